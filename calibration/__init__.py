@@ -1,0 +1,1 @@
+"""mocapd.calibration: camera models, intrinsics/extrinsics estimation, calibration files, triangulation."""

@@ -1,0 +1,102 @@
+"""The CameraModel value object: pinhole + OpenCV distortion, with pose.
+
+Extrinsics map world to camera: ``x_cam = R @ x_world + t`` (metres), camera
+axes OpenCV's (x right, y down, z forward). Distortion is OpenCV's
+``(k1, k2, p1, p2[, k3[, k4, k5, k6]])``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+def _ro(a, shape, name):
+    a = np.array(a, dtype=np.float64)
+    if shape is not None and a.shape != shape:
+        raise ValueError(f"CameraModel.{name} must have shape {shape}, got {a.shape}")
+    a.flags.writeable = False
+    return a
+
+
+@dataclass(frozen=True, slots=True)
+class CameraModel:
+    """name; K (3, 3) pixels; dist (N,) OpenCV coefficients; R (3, 3) and t (3,)
+    world→camera in metres; size_wh (width, height) pixels."""
+
+    name: str
+    K: np.ndarray
+    dist: np.ndarray
+    size_wh: tuple[int, int]
+    R: np.ndarray = None  # type: ignore[assignment]
+    t: np.ndarray = None  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "K", _ro(self.K, (3, 3), "K"))
+        d = _ro(np.ravel(self.dist) if self.dist is not None else np.zeros(5), None, "dist")
+        if d.ndim != 1 or d.size not in (4, 5, 8, 12, 14):
+            raise ValueError(f"CameraModel.dist must have 4, 5, 8, 12 or 14 coefficients, got {d.size}")
+        object.__setattr__(self, "dist", d)
+        object.__setattr__(self, "R", _ro(np.eye(3) if self.R is None else self.R, (3, 3), "R"))
+        object.__setattr__(self, "t", _ro(np.zeros(3) if self.t is None else np.ravel(self.t), (3,), "t"))
+        object.__setattr__(self, "size_wh", (int(self.size_wh[0]), int(self.size_wh[1])))
+
+    # -- construction -------------------------------------------------------
+    @classmethod
+    def from_fov(cls, name: str, size_wh: tuple[int, int], hfov_deg: float) -> CameraModel:
+        """An uncalibrated pinhole camera from a horizontal field of view."""
+        w, h = size_wh
+        f = 0.5 * w / np.tan(0.5 * np.deg2rad(hfov_deg))
+        K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+        return cls(name=name, K=K, dist=np.zeros(5), size_wh=size_wh)
+
+    # -- geometry -----------------------------------------------------------
+    @property
+    def P(self) -> np.ndarray:
+        """(3, 4) projection matrix K [R | t] (ignores distortion)."""
+        return self.K @ np.hstack([self.R, self.t[:, None]])
+
+    @property
+    def center_world(self) -> np.ndarray:
+        """(3,) camera centre in world coordinates."""
+        return -self.R.T @ self.t
+
+    def world_to_cam(self, X_world: np.ndarray) -> np.ndarray:
+        """(..., 3) world metres → (..., 3) camera metres."""
+        return np.asarray(X_world) @ self.R.T + self.t
+
+    def cam_to_world(self, X_cam: np.ndarray) -> np.ndarray:
+        """(..., 3) camera metres → (..., 3) world metres."""
+        return (np.asarray(X_cam) - self.t) @ self.R
+
+    def project_cam(self, X_cam: np.ndarray) -> np.ndarray:
+        """(..., 3) camera-frame points → (..., 2) distorted pixels."""
+        X = np.asarray(X_cam, dtype=np.float64)
+        shape = X.shape[:-1]
+        uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
+        return uv.reshape(*shape, 2)
+
+    def project(self, X_world: np.ndarray) -> np.ndarray:
+        """(..., 3) world points → (..., 2) distorted pixels."""
+        return self.project_cam(self.world_to_cam(X_world))
+
+    def undistort_points(self, uv_px: np.ndarray) -> np.ndarray:
+        """(..., 2) distorted pixels → (..., 2) normalised image coordinates (x/z, y/z)."""
+        uv = np.asarray(uv_px, dtype=np.float64)
+        shape = uv.shape[:-1]
+        n = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist)
+        return n.reshape(*shape, 2)
+
+    def unproject(self, uv_px: np.ndarray, depth_m: np.ndarray | float) -> np.ndarray:
+        """(..., 2) distorted pixels and depth (z, metres) → (..., 3) camera-frame points."""
+        n = self.undistort_points(uv_px)
+        z = np.asarray(depth_m, dtype=np.float64)[..., None]
+        return np.concatenate([n * z, z], axis=-1)
+
+    def undistort_image(self, image: np.ndarray) -> np.ndarray:
+        return cv2.undistort(image, self.K, self.dist)
+
+    def with_pose(self, R: np.ndarray, t: np.ndarray) -> CameraModel:
+        return CameraModel(self.name, self.K, self.dist, self.size_wh, R, t)

@@ -1,0 +1,1 @@
+"""mocapd.daemon: CLI, config schema, pipeline orchestration, sinks, metrics, service."""

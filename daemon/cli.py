@@ -1,0 +1,79 @@
+"""The ``mocapd`` command. Every verb is registered here, in one place.
+
+A verb is a module with ``add_arguments(parser)`` and ``main(args) -> int``;
+it is imported only when that verb runs (or its --help is asked for), so a
+webcam machine never imports depthai, torch or the browser test kit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+# verb -> (module, one-line help)
+VERBS: dict[str, tuple[str, str]] = {
+    "run": ("mocapd.daemon.cli_run", "run the capture daemon in the foreground"),
+    "replay": ("mocapd.daemon.cli_replay", "replay videos or an MCAP recording through the pipeline"),
+    "record": ("mocapd.daemon.cli_record", "record cameras to MCAP without fitting"),
+    "demo": ("mocapd.daemon.cli_demo", "run the full pipeline on the Pose2Sim demo footage"),
+    "calibrate": ("mocapd.calibration.cli", "camera intrinsics, extrinsics and calibration files"),
+    "fit": ("mocapd.fitting.cli_fit", "fit SMPL poses to 3D keypoints (npz in, npz out)"),
+    "keypoints": ("mocapd.fitting.cli_keypoints", "detect 2D/3D keypoints in a video or image folder"),
+    "refine": ("mocapd.daemon.cli_refine", "A-NeRF refinement of a recording (one job, or the worker)"),
+    "bench": ("mocapd.daemon.cli_bench", "run the benchmarks in bench/ and print their tables"),
+    "status": ("mocapd.daemon.cli_status", "print a running daemon's metrics as a table"),
+    "check-config": ("mocapd.daemon.cli_check_config", "validate a config file"),
+    "estop": ("mocapd.daemon.cli_estop", "latch (or clear) the emergency stop of a running daemon"),
+}
+
+
+def _load(verb: str):
+    mod, _ = VERBS[verb]
+    return importlib.import_module(mod)
+
+
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="mocapd",
+        description="Realtime markerless motion capture: cameras -> keypoints -> SMPL -> robots and avatars.",
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = p.add_subparsers(dest="verb", metavar="VERB")
+    for verb, (_, helptext) in VERBS.items():
+        sp = sub.add_parser(verb, help=helptext, description=helptext)
+        if verb == only:
+            _load(verb).add_arguments(sp)
+    return p
+
+
+def setup_logging(verbose: bool = False, level: str = "info") -> None:
+    """journald-friendly: one line per record, no timestamps (journald adds them)."""
+    lvl = logging.DEBUG if verbose else getattr(logging, level.upper(), logging.INFO)
+    fmt = "%(levelname)s %(name)s: %(message)s"
+    logging.basicConfig(level=lvl, format=fmt, stream=sys.stderr, force=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    verb = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(verb if verb in VERBS else None)
+    args = parser.parse_args(argv)
+    if not args.verb:
+        parser.print_help()
+        return 2
+    setup_logging(args.verbose)
+    from mocapd.daemon.errors import MocapError
+
+    try:
+        return int(_load(args.verb).main(args) or 0)
+    except MocapError as e:
+        print(f"mocapd {args.verb}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,378 @@
+"""The config schema: TOML read with tomllib, validated into typed models.
+
+One pydantic model per section (cameras, model, fitting, filter, outputs,
+recording, refine, metrics, preview). Unknown keys are errors. Every problem
+is reported with the file, the line and the dotted key
+(:func:`load_config` raises :class:`ConfigError` listing all of them).
+
+Each component owns its section's model here; keep the fields documented:
+the descriptions are the reference for ``config/default.toml``.
+"""
+
+from __future__ import annotations
+
+import re
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from mocapd.daemon.errors import ConfigError
+
+
+class Section(BaseModel):
+    """Base of every config model: unknown keys are errors, values are frozen."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+# --------------------------------------------------------------------- cameras
+CameraKind = Literal["v4l2", "oak", "video", "images", "mcap", "synthetic", "fake"]
+
+
+class CameraConfig(Section):
+    """One camera source (``[[cameras]]``)."""
+
+    name: str = Field(description="unique camera name; matches the calibration's camera name")
+    kind: CameraKind = Field(description="driver: v4l2, oak, video, images, mcap, synthetic, fake")
+    device: str | int | None = Field(None, description="v4l2: index or /dev/v4l/by-id path; oak: MXID or IP")
+    path: str | None = Field(None, description="video file, image folder or MCAP file")
+    topic: str | None = Field(None, description="mcap: image topic to replay (default /<name>/image)")
+    width: int = Field(1280, gt=0, description="requested width, pixels")
+    height: int = Field(720, gt=0, description="requested height, pixels")
+    fps: float = Field(30.0, gt=0, description="requested frame rate")
+    fourcc: str = Field("MJPG", min_length=4, max_length=4, description="v4l2 pixel format")
+    hfov_deg: float = Field(70.0, gt=1, lt=179, description="horizontal FOV used when no calibration is given")
+    realtime: bool = Field(True, description="files: replay at recorded timing (false = as fast as possible)")
+    loop: bool = Field(False, description="files: start again at the end")
+    depth: bool = Field(False, description="oak: stereo depth aligned to colour")
+    read_timeout_s: float = Field(1.0, gt=0, description="a read that waits longer counts as a failure")
+    open_timeout_s: float = Field(5.0, gt=0, description="bounded wait for the device to open")
+    reconnect_max_s: float = Field(5.0, gt=0, description="cap of the reconnect back-off")
+    seed: int = Field(0, description="synthetic: motion seed")
+    rotate: Literal[0, 90, 180, 270] = Field(0, description="rotate frames clockwise by this many degrees")
+
+
+class RigConfig(Section):
+    """The camera rig as a whole."""
+
+    calibration: str | None = Field(None, description="anipose/Pose2Sim calibration TOML; none = per-camera FOV")
+    sync_tolerance_ms: float = Field(8.0, gt=0, description="frames within this of each other form one set")
+    max_set_wait_ms: float = Field(40.0, gt=0, description="wait this long for the other views, then emit with gaps")
+
+
+# ----------------------------------------------------------------------- model
+class ModelConfig(Section):
+    """Keypoint model runtime (perception)."""
+
+    path: str = Field("blazepose_full", description="shipped model name or path to an .onnx with a .toml spec beside it")
+    providers: list[str] = Field(["CPUExecutionProvider"], description="ONNX Runtime providers, in order of preference")
+    intra_op_threads: int = Field(1, ge=0, description="ONNX Runtime intra-op threads (0 = runtime default)")
+    inter_op_threads: int = Field(1, ge=0, description="ONNX Runtime inter-op threads (0 = runtime default)")
+    warmup_runs: int = Field(2, ge=0, description="inferences run at start-up before the first frame")
+    detector: Literal["blazepose", "hog", "none"] = Field("blazepose", description="person detector on start and loss")
+    min_presence: float = Field(0.5, ge=0, le=1, description="pose-presence score below this counts as lost")
+    min_keypoint_conf: float = Field(0.3, ge=0, le=1, description="keypoints below this confidence are dropped (conf 0)")
+    stature_m: float = Field(1.70, gt=0.5, lt=2.5, description="assumed body height for single-view metric scale")
+
+
+# --------------------------------------------------------------------- fitting
+class FittingConfig(Section):
+    """KAMA articulation and the per-frame refinement."""
+
+    body: str = Field("open", description='"open" (shipped) or a path to a body-model npz / SMPL .npz / .pkl')
+    iters: int = Field(5, ge=0, description="refinement iterations per frame (0 = KAMA only)")
+    solver: Literal["adam", "lm"] = Field("adam", description="refinement solver")
+    lr: float = Field(0.02, gt=0, description="Adam learning rate")
+    w_2d: float = Field(1.0, ge=0, description="weight of the 2D reprojection term L2D")
+    w_3d: float = Field(500.0, ge=0, description="weight of the 3D keypoint term L3D")
+    w_pose: float = Field(5.0, ge=0, description="weight of the pose prior Lpose")
+    w_shape: float = Field(4.78, ge=0, description="weight of the shape prior Lshape")
+    w_temporal: float = Field(10.0, ge=0, description="weight of the pull towards the previous frame")
+    fit_shape: bool = Field(True, description="optimise betas (else keep them fixed)")
+    min_conf: float = Field(0.2, ge=0, le=1, description="keypoints below this confidence are treated as missing")
+
+
+# ---------------------------------------------------------------------- filter
+class FilterConfig(Section):
+    """One Euro filter and the tracking state."""
+
+    enabled: bool = Field(True, description="apply the One Euro filter")
+    target: Literal["pose", "keypoints"] = Field("keypoints", description="filter the keypoints before fitting, or the pose after")
+    min_cutoff_hz: float = Field(1.0, gt=0, description="One Euro minimum cutoff frequency")
+    beta: float = Field(0.05, ge=0, description="One Euro speed coefficient")
+    d_cutoff_hz: float = Field(1.0, gt=0, description="One Euro cutoff for the derivative")
+    lost_after_s: float = Field(0.5, gt=0, description="no good pose for this long → tracking lost")
+    min_tracked_keypoints: int = Field(8, ge=1, le=26, description="fewer confident keypoints counts as no pose")
+
+
+# --------------------------------------------------------------------- outputs
+class ChannelConfig(Section):
+    """One output channel of a hardware rig: an SMPL joint angle → a command."""
+
+    name: str = Field(description="channel name (for logs and metrics)")
+    index: int = Field(ge=0, description="servo channel / motor id / Dynamixel id on the wire")
+    joint: str = Field(description="SMPL joint name, e.g. l_elbow")
+    angle: Literal["swing_x", "swing_y", "swing_z", "twist", "euler_x", "euler_y", "euler_z", "axis"] = Field(
+        "euler_x", description="which angle of the joint's local rotation drives this channel"
+    )
+    euler_order: str = Field("xyz", pattern="^[xyz]{3}$", description="axis order for euler_* angles")
+    axis: tuple[float, float, float] = Field((1.0, 0.0, 0.0), description="for angle = axis: the rotation axis")
+    sign: Literal[-1, 1] = Field(1, description="+1 or -1")
+    gain: float = Field(1.0, description="command units per radian after sign")
+    offset: float = Field(0.0, description="added after gain, in command units")
+    neutral: float = Field(description="safe/rest command, in command units")
+    min: float = Field(description="lowest allowed command")
+    max: float = Field(description="highest allowed command")
+    max_speed: float = Field(gt=0, description="slew limit, command units per second")
+
+
+class OutputConfig(Section):
+    """One sink (``[[outputs]]``); which keys apply depends on ``kind``."""
+
+    kind: Literal[
+        "maestro", "dynamixel", "ssc32", "odrive", "cubemars", "dbc", "vmc", "websocket", "bvh", "amass", "recorder"
+    ] = Field(description="sink type")
+    name: str | None = Field(None, description="sink name (default: kind)")
+    enabled: bool = Field(True, description="open this sink")
+    port: str | None = Field(None, description="serial port URL (/dev/ttyACM0, loop://) or CAN channel")
+    baudrate: int | None = Field(None, gt=0, description="serial baud rate / CAN bitrate")
+    interface: str | None = Field(None, description="python-can interface (socketcan, virtual, ...)")
+    protocol: Literal["compact", "pololu", "mini_multi"] | None = Field(None, description="maestro wire form")
+    device_number: int = Field(12, ge=0, le=127, description="maestro Pololu-protocol device number")
+    dbc: str | None = Field(None, description="dbc: the DBC file")
+    message: str | None = Field(None, description="dbc: message name")
+    host: str = Field("127.0.0.1", description="network sinks: address to send to / bind")
+    udp_port: int | None = Field(None, gt=0, lt=65536, description="vmc: UDP port (default 39539)")
+    tcp_port: int | None = Field(None, gt=0, lt=65536, description="websocket: TCP port")
+    token: str | None = Field(None, description="websocket: clients must send this token")
+    path: str | None = Field(None, description="file sinks: output path")
+    rate_hz: float = Field(100.0, gt=0, description="hardware sinks: command rate")
+    queue: int = Field(4, ge=1, description="bounded queue length (drop oldest)")
+    hold_s: float = Field(0.5, ge=0, description="on tracking loss hold this long, then ease to neutral")
+    watchdog_s: float = Field(0.3, gt=0, description="no fresh pose for this long → as on loss")
+    ramp_s: float = Field(2.0, ge=0, description="start-up ramp from neutral")
+    estop_input: str | None = Field(None, description="optional e-stop input (e.g. a file or GPIO path) that latches")
+    channels: list[ChannelConfig] = Field([], description="hardware sinks: the channels")
+
+
+# ------------------------------------------------------------------- recording
+class RecordingConfig(Section):
+    """MCAP recording of frames, calibration, keypoints and poses."""
+
+    enabled: bool = Field(False, description="record while running")
+    dir: str = Field("recordings", description="folder for new recordings")
+    jpeg_quality: int = Field(85, ge=10, le=100, description="JPEG quality of recorded frames")
+    chunk_bytes: int = Field(1_000_000, gt=1000, description="MCAP chunk size cap (a crash loses at most one chunk)")
+    chunk_seconds: float = Field(0.5, gt=0, description="close a chunk at least this often")
+    frames: bool = Field(True, description="record camera frames")
+    queue_refine: bool = Field(False, description="queue finished recordings for A-NeRF refinement")
+
+
+# ---------------------------------------------------------------------- refine
+class RefineConfig(Section):
+    """The background A-NeRF refinement stage."""
+
+    queue_dir: str = Field("refine-queue", description="persistent job queue folder")
+    backend: Literal["local", "ray"] = Field("local", description="run jobs on the local worker or a Ray cluster")
+    ray_address: str | None = Field(None, description='Ray cluster address ("auto", "ray://host:10001")')
+    preset: Literal["cpu", "gpu"] = Field("cpu", description="size preset of the A-NeRF model and schedule")
+    device: str = Field("auto", description='torch device ("auto", "cpu", "cuda")')
+    iters: int | None = Field(None, gt=0, description="override the preset's iteration count")
+    nice: int = Field(10, ge=0, le=19, description="worker process niceness")
+    cutoff_t_m: float = Field(0.5, gt=0, description="cutoff distance t of h = 1 - sigmoid(tau (v - t))")
+    tau_start: float = Field(20.0, gt=0, description="cutoff sharpness at the start")
+    tau_max: float = Field(2000.0, gt=0, description="cutoff sharpness cap")
+    dist_freqs: int = Field(7, ge=0, description="positional-encoding frequencies of the joint distance")
+    ray_freqs: int = Field(4, ge=0, description="positional-encoding frequencies of the ray direction")
+    code_size: int = Field(16, ge=0, description="per-image appearance code size")
+    pose_eps: float = Field(0.01, ge=0, description="tolerance of the pose regulariser")
+    w_pose_reg: float = Field(2.0, ge=0, description="weight of the pose regulariser")
+    w_smooth: float = Field(0.05, ge=0, description="weight of the acceleration prior")
+
+
+# --------------------------------------------------------------------- metrics
+class MetricsConfig(Section):
+    """Prometheus metrics endpoint."""
+
+    enabled: bool = Field(True, description="serve metrics")
+    host: str = Field("127.0.0.1", description="bind address")
+    port: int = Field(9478, ge=0, lt=65536, description="TCP port (0 = any free port)")
+
+
+class PreviewConfig(Section):
+    """The live preview page."""
+
+    enabled: bool = Field(True, description="serve the preview page")
+    host: str = Field("127.0.0.1", description="bind address")
+    port: int = Field(8478, ge=0, lt=65536, description="TCP port (0 = any free port)")
+    jpeg_fps: float = Field(10.0, gt=0, description="camera frames sent to the page per second")
+    jpeg_width: int = Field(640, gt=0, description="frames are scaled to this width for the page")
+
+
+class DaemonConfig(Section):
+    """Service behaviour."""
+
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
+    shutdown_timeout_s: float = Field(5.0, gt=0, description="SIGTERM: finish within this")
+    status_interval_s: float = Field(2.0, gt=0, description="sd_notify STATUS= period")
+
+
+class Config(Section):
+    """The whole mocapd config."""
+
+    daemon: DaemonConfig = DaemonConfig()
+    cameras: list[CameraConfig] = Field([], description="camera sources")
+    rig: RigConfig = RigConfig()
+    model: ModelConfig = ModelConfig()
+    fitting: FittingConfig = FittingConfig()
+    filter: FilterConfig = FilterConfig()
+    outputs: list[OutputConfig] = Field([], description="sinks")
+    recording: RecordingConfig = RecordingConfig()
+    refine: RefineConfig = RefineConfig()
+    metrics: MetricsConfig = MetricsConfig()
+    preview: PreviewConfig = PreviewConfig()
+
+    # set by load_config: where the file was (relative paths resolve against it)
+    source: Annotated[str | None, Field(exclude=True)] = None
+
+    def resolve_path(self, p: str | None) -> Path | None:
+        """A path from the config, relative to the config file's folder."""
+        if p is None:
+            return None
+        q = Path(p).expanduser()
+        if not q.is_absolute() and self.source:
+            q = Path(self.source).resolve().parent / q
+        return q
+
+
+# --------------------------------------------------------------- line finding
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([^\]]+?)\s*\]\]?\s*(#.*)?$")
+_KEY = re.compile(r"""^\s*((?:[A-Za-z0-9_-]+|"[^"]*"|'[^']*')(?:\s*\.\s*(?:[A-Za-z0-9_-]+|"[^"]*"|'[^']*'))*)\s*=""")
+
+
+def _split_key(k: str) -> list[str]:
+    parts = re.findall(r"""[A-Za-z0-9_-]+|"[^"]*"|'[^']*'""", k)
+    return [p.strip("\"'") for p in parts]
+
+
+def key_lines(text: str) -> dict[tuple, int]:
+    """Map each dotted key path (array indices included) to its 1-based line.
+
+    A small scanner for the TOML forms configs use: tables, arrays of tables
+    and ``key = value`` lines (dotted keys allowed). Keys inside inline tables
+    or multi-line values map to the line where their value starts.
+    """
+    out: dict[tuple, int] = {}
+    counts: dict[tuple, int] = {}
+    table: tuple = ()
+    in_multiline = None
+    for n, line in enumerate(text.splitlines(), 1):
+        if in_multiline:
+            if in_multiline in line:
+                in_multiline = None
+            continue
+        m = _HEADER.match(line)
+        if m and not _KEY.match(line):
+            path = tuple(_split_key(m.group(2)))
+            # resolve indices of enclosing arrays of tables
+            resolved: list = []
+            for i in range(len(path)):
+                resolved.append(path[i])
+                pre = tuple(path[: i + 1])
+                if pre in counts and (i < len(path) - 1 or m.group(1) != "[["):
+                    resolved.append(counts[pre] - 1)
+            if m.group(1) == "[[":
+                counts[path] = counts.get(path, 0) + 1
+                resolved.append(counts[path] - 1)
+            table = tuple(resolved)
+            out.setdefault(table, n)
+            continue
+        k = _KEY.match(line)
+        if k:
+            out.setdefault(table + tuple(_split_key(k.group(1))), n)
+            rest = line[k.end():]
+            for q in ('"""', "'''"):
+                if rest.count(q) == 1:
+                    in_multiline = q
+    return out
+
+
+def _line_for(loc: tuple, lines: dict[tuple, int]) -> int | None:
+    loc = tuple(loc)
+    while loc:
+        if loc in lines:
+            return lines[loc]
+        loc = loc[:-1]
+    return None
+
+
+def _describe(err: dict) -> str:
+    t = err.get("type", "")
+    if t == "extra_forbidden":
+        return "unknown key (typo?)"
+    if t == "missing":
+        return "required key is missing"
+    msg = err.get("msg", "invalid")
+    if "input" in err and t not in ("missing",):
+        inp = err["input"]
+        if not isinstance(inp, dict | list):
+            msg += f" (got {inp!r})"
+    return msg
+
+
+def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None = None) -> Config:
+    """Validate an already-parsed config dict; raise ConfigError naming every problem."""
+    try:
+        cfg = Config.model_validate(data)
+    except ValidationError as e:
+        lines = key_lines(text) if text else {}
+        problems = []
+        for err in e.errors():
+            loc = tuple(err["loc"])
+            dotted = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in loc).replace(".[", "[")
+            problems.append((file, _line_for(loc, lines), dotted, _describe(err)))
+        raise ConfigError(f"{file}: {len(problems)} problem(s) in config", problems) from None
+    _check_cross(cfg, file, text)
+    return cfg.model_copy(update={"source": file})
+
+
+def _check_cross(cfg: Config, file: str, text: str | None) -> None:
+    """Rules that span keys: unique camera names, etc."""
+    lines = key_lines(text) if text else {}
+    problems = []
+    seen: dict[str, int] = {}
+    for i, c in enumerate(cfg.cameras):
+        if c.name in seen:
+            problems.append((file, _line_for(("cameras", i, "name"), lines), f"cameras[{i}].name",
+                             f"duplicate camera name {c.name!r} (also cameras[{seen[c.name]}])"))
+        seen[c.name] = i
+        if c.kind in ("video", "images", "mcap") and not c.path:
+            problems.append((file, _line_for(("cameras", i), lines), f"cameras[{i}].path",
+                             f"a {c.kind} camera needs a path"))
+    if problems:
+        raise ConfigError(f"{file}: {len(problems)} problem(s) in config", problems)
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Read and validate a TOML config (``None`` = the shipped default).
+
+    Raises ConfigError (with file, line and dotted key per problem)."""
+    if path is None:
+        from mocapd.configs import DEFAULT_CONFIG
+
+        path = DEFAULT_CONFIG
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read config: {e.strerror or e}") from e
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        m = re.search(r"line (\d+)", str(e))
+        raise ConfigError(
+            f"{p}: not valid TOML", [(str(p), int(m.group(1)) if m else None, "", str(e))]
+        ) from e
+    return validate_dict(data, str(p), text)

@@ -1,0 +1,63 @@
+"""The one error tree of mocapd.
+
+Every error a user can see derives from :class:`MocapError`; vendor errors are
+wrapped with ``raise ... from e`` so the cause stays visible.
+"""
+
+from __future__ import annotations
+
+
+class MocapError(Exception):
+    """Base of every mocapd error."""
+
+
+class ConfigError(MocapError):
+    """A config file is unreadable or does not validate.
+
+    ``problems`` holds one ``(file, line, dotted_key, message)`` per problem;
+    ``str()`` lists them all, one per line.
+    """
+
+    def __init__(self, message: str, problems: list[tuple[str, int | None, str, str]] | None = None):
+        self.problems = list(problems or [])
+        if self.problems:
+            lines = [message] + [format_problem(*p) for p in self.problems]
+            message = "\n".join(lines)
+        super().__init__(message)
+
+
+def format_problem(file: str, line: int | None, key: str, msg: str) -> str:
+    where = f"{file}:{line}" if line is not None else file
+    return f"{where}: {key or '<root>'}: {msg}"
+
+
+class DeviceError(MocapError):
+    """A camera, serial port, CAN bus or socket failed."""
+
+
+class DeviceNotAvailable(DeviceError):
+    """The device (or its driver library) is not present or cannot be opened."""
+
+
+class DeviceIOError(DeviceError):
+    """A device was open and a read or write failed."""
+
+
+class FrameTimeout(MocapError, TimeoutError):
+    """No frame arrived within the timeout."""
+
+
+class ModelError(MocapError):
+    """A model file is missing, malformed, or does not match its spec."""
+
+
+class RecordingError(MocapError):
+    """A recording cannot be written or read."""
+
+
+class DatasetUnavailable(MocapError):
+    """A dataset could not be fetched from the package registry."""
+
+
+class SafetyError(MocapError):
+    """A command was refused by the output safety layer."""

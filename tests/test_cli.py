@@ -1,0 +1,40 @@
+import subprocess
+import sys
+
+import pytest
+
+from mocapd.daemon.cli import VERBS
+
+REQUIRED = {"run", "replay", "record", "demo", "calibrate", "fit", "keypoints", "refine", "bench",
+            "status", "check-config"}
+
+
+def mocapd(*args):
+    return subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", *args], capture_output=True, text=True)
+
+
+def test_top_help_lists_every_verb():
+    r = mocapd("--help")
+    assert r.returncode == 0
+    assert REQUIRED <= set(VERBS)
+    for verb in VERBS:
+        assert verb in r.stdout
+
+
+@pytest.mark.parametrize("verb", sorted(VERBS))
+def test_verb_help(verb):
+    r = mocapd(verb, "--help")
+    assert r.returncode == 0, r.stderr
+    assert f"mocapd {verb}" in r.stdout
+
+
+def test_no_verb_prints_help_and_fails():
+    r = mocapd()
+    assert r.returncode == 2 and "VERB" in r.stdout
+
+
+def test_console_script_installed():
+    import shutil
+    from pathlib import Path
+    exe = Path(sys.executable).parent / "mocapd"
+    assert exe.exists() or shutil.which("mocapd")

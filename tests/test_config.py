@@ -1,0 +1,113 @@
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from mocapd.configs import CONFIG_DIR, DEFAULT_CONFIG
+from mocapd.daemon.config import Config, key_lines, load_config
+from mocapd.daemon.config_doc import render
+from mocapd.daemon.errors import ConfigError
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "c.toml"
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+def test_default_config_is_valid_and_complete():
+    cfg = load_config(DEFAULT_CONFIG)
+    assert cfg.cameras[0].kind == "v4l2"
+    # the shipped file is exactly the schema's rendering: every key, current defaults
+    assert DEFAULT_CONFIG.read_text() == render()
+    # and its values equal the models' defaults
+    d = Config()
+    for sec in ("daemon", "rig", "model", "fitting", "filter", "recording", "refine", "metrics", "preview"):
+        assert getattr(cfg, sec) == getattr(d, sec), sec
+
+
+@pytest.mark.parametrize("example", sorted((CONFIG_DIR / "examples").glob("*.toml")), ids=lambda p: p.name)
+def test_examples_validate(example):
+    load_config(example)
+
+
+def test_misspelled_key_names_key_and_line(tmp_path):
+    p = write(tmp_path, """\
+        [model]
+        path = "blazepose_full"
+
+        [[cameras]]
+        name = "a"
+        kind = "v4l2"
+
+        [[cameras]]
+        name = "b"
+        kind = "v4l2"
+        fsp = 30
+        """)
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    (file, line, key, msg), = ei.value.problems
+    assert file == str(p) and line == 11 and key == "cameras[1].fsp" and "unknown key" in msg
+
+
+def test_every_problem_is_reported(tmp_path):
+    p = write(tmp_path, """\
+        [fitting]
+        iters = -1
+        solver = "newton"
+        [metrics]
+        port = 99999
+        """)
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    got = {(k, line) for _, line, k, _ in ei.value.problems}
+    assert got == {("fitting.iters", 2), ("fitting.solver", 3), ("metrics.port", 5)}
+
+
+def test_cross_checks(tmp_path):
+    p = write(tmp_path, """\
+        [[cameras]]
+        name = "a"
+        kind = "video"
+        [[cameras]]
+        name = "a"
+        kind = "v4l2"
+        """)
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    msgs = " ".join(m for *_, m in ei.value.problems)
+    assert "needs a path" in msgs and "duplicate camera name" in msgs
+
+
+def test_bad_toml_and_missing_file(tmp_path):
+    p = write(tmp_path, "[model\npath = 1\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(p)
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_config(tmp_path / "nope.toml")
+
+
+def test_relative_paths_resolve_against_file(tmp_path):
+    p = write(tmp_path, '[rig]\ncalibration = "calib.toml"\n')
+    cfg = load_config(p)
+    assert cfg.resolve_path(cfg.rig.calibration) == tmp_path / "calib.toml"
+
+
+def test_key_lines_dotted_and_nested():
+    lines = key_lines('a = 1\n[t]\nx.y = 2\n[[arr]]\nk = 1\n[[arr]]\nk = 2\n[[arr.sub]]\nz = 0\n')
+    assert lines[("a",)] == 1 and lines[("t", "x", "y")] == 3
+    assert lines[("arr", 1, "k")] == 7 and lines[("arr", 1, "sub", 0, "z")] == 9
+
+
+def test_check_config_cli(tmp_path):
+    good = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "check-config", str(DEFAULT_CONFIG)],
+                          capture_output=True, text=True)
+    assert good.returncode == 0 and good.stdout.strip().endswith("ok")
+    p = write(tmp_path, "[filter]\nmin_cutof_hz = 2\n")
+    bad = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "check-config", str(p)],
+                         capture_output=True, text=True)
+    assert bad.returncode == 1
+    assert f"{p}:2: filter.min_cutof_hz: unknown key" in bad.stderr
