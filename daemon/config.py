@@ -16,7 +16,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from mocapd.daemon.errors import ConfigError
 
@@ -108,28 +108,71 @@ class FilterConfig(Section):
 
 
 # --------------------------------------------------------------------- outputs
+ChannelUnit = Literal["us", "deg", "rad", "turns"]
+HARDWARE_KINDS = ("maestro", "dynamixel", "ssc32", "odrive", "cubemars", "dbc")
+SERIAL_KINDS = ("maestro", "dynamixel", "ssc32")
+CAN_KINDS = ("odrive", "cubemars", "dbc")
+
+
 class ChannelConfig(Section):
-    """One output channel of a hardware rig: an SMPL joint angle → a command."""
+    """One output channel of a hardware rig: an SMPL joint angle → a command.
+
+    command = offset + gain * sign * angle (angle in radians), then the safety
+    layer clamps it to [min, max] and limits its speed to max_speed.
+    """
 
     name: str = Field(description="channel name (for logs and metrics)")
     index: int = Field(ge=0, description="servo channel / motor id / Dynamixel id on the wire")
     joint: str = Field(description="SMPL joint name, e.g. l_elbow")
     angle: Literal["swing_x", "swing_y", "swing_z", "twist", "euler_x", "euler_y", "euler_z", "axis"] = Field(
-        "euler_x", description="which angle of the joint's local rotation drives this channel"
+        "euler_x",
+        description="which angle of the joint's local rotation drives this channel: euler_* (intrinsic, "
+        "euler_order), twist (about axis) / swing_* (component of the swing rotation vector, twist axis = axis), "
+        "axis (rotation vector projected on axis)",
     )
     euler_order: str = Field("xyz", pattern="^[xyz]{3}$", description="axis order for euler_* angles")
-    axis: tuple[float, float, float] = Field((1.0, 0.0, 0.0), description="for angle = axis: the rotation axis")
+    axis: tuple[float, float, float] = Field((1.0, 0.0, 0.0), description="twist axis (twist, swing_*) or the single axis (axis)")
+    unit: ChannelUnit = Field("deg", description="command unit: us (servo pulse), deg, rad, turns (motor turns)")
     sign: Literal[-1, 1] = Field(1, description="+1 or -1")
-    gain: float = Field(1.0, description="command units per radian after sign")
-    offset: float = Field(0.0, description="added after gain, in command units")
+    gain: float | None = Field(
+        None, description="command units per radian after sign (default: the unit's own: deg 57.3, rad 1, "
+        "turns 1/2pi, us 2000/pi = a 180-degree servo over 500-2500 us)"
+    )
+    offset: float = Field(0.0, description="added after gain, in command units (the command at angle 0)")
     neutral: float = Field(description="safe/rest command, in command units")
     min: float = Field(description="lowest allowed command")
     max: float = Field(description="highest allowed command")
     max_speed: float = Field(gt=0, description="slew limit, command units per second")
+    signal: str | None = Field(None, description="dbc: the DBC signal this channel writes")
+
+    @model_validator(mode="after")
+    def _limits(self):
+        import math
+
+        vals = (self.offset, self.neutral, self.min, self.max, self.max_speed) + (
+            () if self.gain is None else (self.gain,))
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError("offset, gain, neutral, min, max and max_speed must be finite")
+        if not self.min < self.max:
+            raise ValueError(f"min ({self.min}) must be below max ({self.max})")
+        if not self.min <= self.neutral <= self.max:
+            raise ValueError(f"neutral ({self.neutral}) must lie within [min, max] = [{self.min}, {self.max}]")
+        if sum(a * a for a in self.axis) < 1e-12:
+            raise ValueError("axis must not be zero")
+        from mocapd.fitting.types import SMPL_JOINTS
+
+        if self.joint not in SMPL_JOINTS:
+            raise ValueError(f"joint {self.joint!r} is not an SMPL joint ({', '.join(SMPL_JOINTS)})")
+        return self
 
 
 class OutputConfig(Section):
-    """One sink (``[[outputs]]``); which keys apply depends on ``kind``."""
+    """One sink (``[[outputs]]``); which keys apply depends on ``kind``.
+
+    Every hardware sink (maestro, dynamixel, ssc32, odrive, cubemars, dbc) runs
+    through the safety layer; no key turns it off (the keys below only tune it,
+    within bounds).
+    """
 
     kind: Literal[
         "maestro", "dynamixel", "ssc32", "odrive", "cubemars", "dbc", "vmc", "websocket", "bvh", "amass", "recorder"
@@ -137,24 +180,71 @@ class OutputConfig(Section):
     name: str | None = Field(None, description="sink name (default: kind)")
     enabled: bool = Field(True, description="open this sink")
     port: str | None = Field(None, description="serial port URL (/dev/ttyACM0, loop://) or CAN channel")
-    baudrate: int | None = Field(None, gt=0, description="serial baud rate / CAN bitrate")
+    baudrate: int | None = Field(None, gt=0, description="serial baud rate / CAN bitrate (default per kind)")
     interface: str | None = Field(None, description="python-can interface (socketcan, virtual, ...)")
-    protocol: Literal["compact", "pololu", "mini_multi"] | None = Field(None, description="maestro wire form")
+    protocol: Literal["compact", "pololu", "mini_multi"] | None = Field(
+        None, description="maestro wire form (default compact; mini_multi = Set Multiple Targets, Mini Maestro only)")
     device_number: int = Field(12, ge=0, le=127, description="maestro Pololu-protocol device number")
     dbc: str | None = Field(None, description="dbc: the DBC file")
     message: str | None = Field(None, description="dbc: message name")
+    static_signals: dict[str, float] = Field({}, description="dbc: fixed values of the message's other signals")
+    goal_address: int = Field(116, ge=0, lt=65536, description="dynamixel: Goal Position address (X series 116)")
+    torque_address: int = Field(64, ge=0, lt=65536, description="dynamixel: Torque Enable address (X series 64)")
+    counts_per_turn: int = Field(4096, gt=0, description="dynamixel: position counts per turn (X series 4096)")
+    group_time_ms: int | None = Field(None, gt=0, description="ssc32: T of each group move (default: one command period)")
+    mit_kp: float = Field(20.0, ge=0, description="cubemars: position gain kp of the MIT command")
+    mit_kd: float = Field(1.0, ge=0, description="cubemars: damping kd of the MIT command")
+    mit_ranges: tuple[float, float, float, float, float] = Field(
+        (12.5, 50.0, 25.0, 500.0, 5.0),
+        description="cubemars: firmware ranges p_max rad, v_max rad/s, t_max N m, kp_max, kd_max (AK70-10)")
     host: str = Field("127.0.0.1", description="network sinks: address to send to / bind")
     udp_port: int | None = Field(None, gt=0, lt=65536, description="vmc: UDP port (default 39539)")
-    tcp_port: int | None = Field(None, gt=0, lt=65536, description="websocket: TCP port")
-    token: str | None = Field(None, description="websocket: clients must send this token")
+    tcp_port: int | None = Field(None, ge=0, lt=65536, description="websocket: TCP port (default 8479; 0 = any free)")
+    token: str | None = Field(None, description="websocket: clients must send this token (?token=... or Bearer)")
     path: str | None = Field(None, description="file sinks: output path")
-    rate_hz: float = Field(100.0, gt=0, description="hardware sinks: command rate")
-    queue: int = Field(4, ge=1, description="bounded queue length (drop oldest)")
-    hold_s: float = Field(0.5, ge=0, description="on tracking loss hold this long, then ease to neutral")
-    watchdog_s: float = Field(0.3, gt=0, description="no fresh pose for this long → as on loss")
-    ramp_s: float = Field(2.0, ge=0, description="start-up ramp from neutral")
-    estop_input: str | None = Field(None, description="optional e-stop input (e.g. a file or GPIO path) that latches")
+    fps: float | None = Field(None, gt=0, description="file sinks: frame rate written (default: from timestamps)")
+    gender: Literal["neutral", "male", "female"] = Field("neutral", description="amass: gender field")
+    rate_hz: float = Field(100.0, gt=0, le=1000, description="hardware sinks: command rate")
+    queue: int = Field(4, ge=1, le=1024, description="bounded queue length (drop oldest)")
+    hold_s: float = Field(0.5, ge=0, le=10, description="on tracking loss hold this long, then ease to neutral")
+    watchdog_s: float = Field(0.3, gt=0, le=2, description="no fresh pose for this long → as on loss")
+    ramp_s: float = Field(2.0, ge=0.1, le=30, description="start-up ramp from neutral (also after an e-stop or reconnect)")
+    ease_fraction: float = Field(0.25, gt=0, le=1, description="easing to neutral runs at this fraction of max_speed")
+    estop_input: str | None = Field(None, description="optional e-stop input (a file or GPIO value path) that latches")
+    estop_input_mode: Literal["exists", "high", "low"] = Field(
+        "exists", description="estop_input trips when the file exists / reads 1 / reads 0 (gpio modes: unreadable trips)")
     channels: list[ChannelConfig] = Field([], description="hardware sinks: the channels")
+
+    @model_validator(mode="after")
+    def _per_kind(self):
+        k = self.kind
+        if k in HARDWARE_KINDS:
+            if not self.channels:
+                raise ValueError(f"a {k} output needs at least one [[outputs.channels]]")
+            if self.port is None:
+                raise ValueError(f"a {k} output needs a port (serial URL or CAN channel)")
+            seen = set()
+            for c in self.channels:
+                key = (c.index, c.signal) if k == "dbc" else c.index
+                if key in seen:
+                    raise ValueError(f"channel index {c.index} used twice")
+                seen.add(key)
+            want = {"maestro": ("us",), "ssc32": ("us",), "dynamixel": ("deg", "rad", "turns"),
+                    "odrive": ("turns",), "cubemars": ("rad",)}.get(k)
+            for c in self.channels:
+                if want and c.unit not in want:
+                    raise ValueError(f"channel {c.name!r}: a {k} output takes unit {' or '.join(want)}, not {c.unit}")
+                if k == "dbc" and not c.signal:
+                    raise ValueError(f"channel {c.name!r}: a dbc output channel needs a signal")
+            if k == "dbc" and not (self.dbc and self.message):
+                raise ValueError("a dbc output needs dbc (file) and message")
+        if k in ("bvh", "amass") and not self.path:
+            raise ValueError(f"a {k} output needs a path")
+        return self
+
+    @property
+    def sink_name(self) -> str:
+        return self.name or self.kind
 
 
 # ------------------------------------------------------------------- recording
