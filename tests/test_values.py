@@ -3,14 +3,16 @@ import pytest
 
 from mocapd.calibration.camera import CameraModel
 from mocapd.drivers.frame import Frame
-from mocapd.fitting.types import BodyPose, Keypoints2p5D, Keypoints3D, SMPL_PARENTS
+from mocapd.fitting.types import SMPL_PARENTS, BodyPose, Keypoints2p5D, Keypoints3D
 
 
 def test_frame_is_frozen_and_checked():
     img = np.zeros((4, 6, 3), np.uint8)
     f = Frame("cam0", img, 123, seq=1)
     assert f.size_wh == (6, 4)
-    with pytest.raises(Exception):
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
         f.seq = 2
     with pytest.raises(ValueError):
         f.image_bgr[0, 0, 0] = 1

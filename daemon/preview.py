@@ -1,0 +1,304 @@
+"""Live preview: a page and its WebSocket feed on one port (127.0.0.1 by default).
+
+The page (``daemon/static/``, plain HTML/CSS/JS, no build step, no CDN) shows
+each camera's latest frame with the detected keypoints and the fitted skeleton
+projected over it, an orbitable 3D view of the skeleton, fps, latency and the
+tracking state, and an emergency-stop button.
+
+Capture is never slowed by the page: ``publish_frame`` / ``publish_pose`` only
+store the latest value and wake the server's own threads (O(1), no encoding on
+the caller). JPEG encoding runs on the preview's encoder thread at
+``jpeg_fps``; poses go out at full rate. Every client has its own latest-value
+slot per stream, so a slow client only ever misses stale values and never
+holds another back.
+
+Messages (JSON text frames), server → page:
+- ``{"type": "hello", "parents": [...24], "bones": [[a, b], ...], "estop": bool}``
+- ``{"type": "frame", "camera", "t_ns", "w", "h", "jpeg_b64", "kp": [[u, v, conf] x26] | null,
+  "skeleton": [[u, v] x24] | null}`` (pixel coordinates of the sent, scaled image)
+- ``{"type": "pose", "t_ns", "seq", "tracking", "frame", "joints": [[x, y, z] x24],
+  "keypoints": [[x, y, z] x26], "latency_ms": float | null}``
+- ``{"type": "estop", "latched": bool}``
+page → server: ``{"type": "estop"}`` latches the daemon's emergency stop
+(clearing is deliberately not offered on the page: use ``mocapd estop --clear``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import logging
+import mimetypes
+import threading
+import time
+from collections.abc import Callable
+from http import HTTPStatus
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mocapd.fitting.types import HALPE_BONES, SMPL_PARENTS
+
+log = logging.getLogger(__name__)
+STATIC = Path(__file__).resolve().parent / "static"
+
+
+class _Client:
+    """One page connection: a latest-value slot per stream and a wake-up event."""
+
+    __slots__ = ("ws", "slots", "event")
+
+    def __init__(self, ws):
+        self.ws = ws
+        self.slots: dict[str, str] = {}
+        self.event = asyncio.Event()
+
+    def offer(self, key: str, msg: str) -> None:
+        self.slots[key] = msg  # replaces a value the client has not taken yet
+        self.event.set()
+
+
+class PreviewServer:
+    """Serve the preview page and feed it.
+
+    ``on_estop`` is called (on the server thread) when the page's e-stop button
+    is pressed; it should latch the daemon's emergency stop.
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 8478, jpeg_fps: float = 10.0,
+                 jpeg_width: int = 640, on_estop: Callable[[], None] | None = None):
+        self.host, self.port = host, port
+        self.jpeg_period_s = 1.0 / jpeg_fps
+        self.jpeg_width = jpeg_width
+        self.on_estop = on_estop
+        self.estop_latched = False
+        self._clients: set[_Client] = set()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._encoder: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._ready = threading.Event()
+        self._lock = threading.Lock()
+        self._frames: dict[str, tuple] = {}  # camera -> (frame, kp2d) latest, not yet encoded
+        self._last_pose = None
+        self._wake = threading.Event()
+        self.stats = {"frames_sent": 0, "poses_sent": 0, "clients": 0}
+        self._start_error: BaseException | None = None
+
+    @classmethod
+    def from_config(cls, cfg, on_estop=None) -> PreviewServer:
+        return cls(cfg.host, cfg.port, cfg.jpeg_fps, cfg.jpeg_width, on_estop)
+
+    # ------------------------------------------------------------ lifecycle
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}/"
+
+    def start(self, timeout: float = 5.0) -> PreviewServer:
+        self._thread = threading.Thread(target=self._run_loop, name="preview-server", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout) or self._start_error:
+            raise OSError(f"preview server did not start on {self.host}:{self.port}: {self._start_error}")
+        self._encoder = threading.Thread(target=self._encode_loop, name="preview-encoder", daemon=True)
+        self._encoder.start()
+        log.info("preview at %s", self.url)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._loop and self._loop.is_running():
+            self._loop.call_soon_threadsafe(self._shutdown_event.set)
+        for t in (self._encoder, self._thread):
+            if t:
+                t.join(timeout=3)
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    # ------------------------------------------------------------ publish (any thread, O(1))
+    def publish_frame(self, frame, keypoints=None) -> None:
+        """Latest frame of a camera (and its 2D keypoints, if any)."""
+        with self._lock:
+            self._frames[frame.camera] = (frame, keypoints)
+        self._wake.set()
+
+    def publish_keypoints(self, camera: str, keypoints) -> None:
+        with self._lock:
+            if camera in self._frames:
+                f, _ = self._frames[camera]
+                self._frames[camera] = (f, keypoints)
+
+    def publish_pose(self, pose) -> None:
+        self._last_pose = pose
+        loop = self._loop
+        if loop is not None and not self._stop.is_set():
+            loop.call_soon_threadsafe(self._send_pose, pose)
+
+    def set_estop(self, latched: bool) -> None:
+        """Tell the pages the daemon's e-stop state (e.g. after ``mocapd estop``)."""
+        self.estop_latched = latched
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._broadcast, "estop", json.dumps({"type": "estop", "latched": latched}))
+
+    # ------------------------------------------------------------ server thread
+    def _run_loop(self) -> None:
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            loop.run_until_complete(self._serve())
+        except BaseException as e:  # noqa: BLE001 - reported to start()
+            self._start_error = e
+            self._ready.set()
+        finally:
+            loop.close()
+
+    async def _serve(self) -> None:
+        from websockets.asyncio.server import serve
+
+        self._shutdown_event = asyncio.Event()
+        async with serve(self._handler, self.host, self.port, process_request=self._http,
+                         max_size=2**16, compression=None) as server:
+            self.port = server.sockets[0].getsockname()[1]
+            self._ready.set()
+            await self._shutdown_event.wait()
+
+    def _http(self, connection, request):
+        from websockets.datastructures import Headers
+        from websockets.http11 import Response
+
+        path = request.path.split("?", 1)[0]
+        if path == "/ws":
+            return None  # go on with the WebSocket handshake
+        name = "index.html" if path in ("/", "/index.html") else path.lstrip("/")
+        f = (STATIC / name).resolve()
+        if STATIC not in f.parents or not f.is_file():
+            return connection.respond(HTTPStatus.NOT_FOUND, "not found\n")
+        ctype = mimetypes.guess_type(f.name)[0] or "application/octet-stream"
+        body = f.read_bytes()
+        headers = Headers([("Content-Type", ctype), ("Content-Length", str(len(body))),
+                           ("Cache-Control", "no-store")])
+        return Response(200, "OK", headers, body)
+
+    async def _handler(self, ws) -> None:
+        client = _Client(ws)
+        self._clients.add(client)
+        self.stats["clients"] = len(self._clients)
+        hello = {"type": "hello", "parents": SMPL_PARENTS.tolist(), "bones": [list(b) for b in HALPE_BONES],
+                 "estop": self.estop_latched}
+        await ws.send(json.dumps(hello))
+        if self._last_pose is not None:
+            client.offer("pose", self._pose_msg(self._last_pose))
+        sender = asyncio.ensure_future(self._sender(client))
+        try:
+            async for raw in ws:
+                try:
+                    msg = json.loads(raw)
+                except (ValueError, TypeError):
+                    continue
+                if isinstance(msg, dict) and msg.get("type") == "estop":
+                    log.warning("e-stop pressed on the preview page")
+                    self.estop_latched = True
+                    if self.on_estop:
+                        try:
+                            self.on_estop()
+                        except Exception:  # noqa: BLE001
+                            log.exception("e-stop callback failed")
+                    self._broadcast("estop", json.dumps({"type": "estop", "latched": True}))
+        except Exception:  # noqa: BLE001 - a broken page connection ends only that page
+            pass
+        finally:
+            sender.cancel()
+            self._clients.discard(client)
+            self.stats["clients"] = len(self._clients)
+
+    async def _sender(self, client: _Client) -> None:
+        try:
+            while True:
+                await client.event.wait()
+                client.event.clear()
+                slots, client.slots = client.slots, {}
+                for msg in slots.values():
+                    await client.ws.send(msg)
+        except Exception:  # noqa: BLE001 - connection closed
+            return
+
+    def _broadcast(self, key: str, msg: str) -> None:
+        for c in list(self._clients):
+            c.offer(key, msg)
+
+    @staticmethod
+    def _pose_msg(pose) -> str:
+        lat = pose.timings_ms.get("e2e") if isinstance(pose.timings_ms, dict) else None
+        if lat is None and pose.timestamp_ns:
+            lat = (time.monotonic_ns() - pose.timestamp_ns) / 1e6
+        return json.dumps({
+            "type": "pose", "t_ns": int(pose.timestamp_ns), "seq": int(pose.seq), "tracking": pose.tracking,
+            "frame": pose.frame, "joints": np.round(pose.joints_m, 4).tolist(),
+            "keypoints": np.round(np.nan_to_num(pose.keypoints_m), 4).tolist(),
+            "latency_ms": None if lat is None else round(float(lat), 2),
+        })
+
+    def _send_pose(self, pose) -> None:
+        if not self._clients or not pose.is_finite():
+            return
+        self._broadcast("pose", self._pose_msg(pose))
+        self.stats["poses_sent"] += 1
+
+    # ------------------------------------------------------------ encoder thread
+    def _encode_loop(self) -> None:
+        next_t = 0.0
+        while not self._stop.is_set():
+            self._wake.wait(timeout=0.5)
+            self._wake.clear()
+            now = time.monotonic()
+            if now < next_t:
+                self._stop.wait(next_t - now)
+            next_t = time.monotonic() + self.jpeg_period_s
+            with self._lock:
+                todo, self._frames = self._frames, {}
+            if not todo or not self._clients:
+                continue
+            for cam, (frame, kp) in todo.items():
+                try:
+                    msg = self._frame_msg(frame, kp, self._last_pose)
+                except Exception:  # noqa: BLE001 - one bad frame must not end the preview
+                    log.exception("preview: cannot encode a frame of %s", cam)
+                    continue
+                if self._loop is not None:
+                    self._loop.call_soon_threadsafe(self._broadcast, f"frame:{cam}", msg)
+                    self.stats["frames_sent"] += 1
+
+    def _frame_msg(self, frame, kp, pose) -> str:
+        img = frame.image_bgr
+        h, w = img.shape[:2]
+        s = min(1.0, self.jpeg_width / w)
+        if s < 1.0:
+            img = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
+        ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 75])
+        if not ok:
+            raise ValueError("JPEG encoding failed")
+        kp_list = None
+        if kp is not None:
+            uv = np.asarray(kp.uv_px) * s
+            kp_list = np.round(np.column_stack([uv, kp.conf]), 2).tolist()
+        skel = None
+        cam = frame.camera_model
+        if pose is not None and cam is not None and pose.is_finite():
+            if pose.frame == f"camera:{frame.camera}":
+                uv = cam.project_cam(pose.joints_m)
+            elif pose.frame == "world":
+                uv = cam.project(pose.joints_m)
+            else:
+                uv = None
+            if uv is not None and np.isfinite(uv).all():
+                skel = np.round(uv * s, 1).tolist()
+        return json.dumps({"type": "frame", "camera": frame.camera, "t_ns": int(frame.timestamp_ns),
+                           "w": img.shape[1], "h": img.shape[0],
+                           "jpeg_b64": base64.b64encode(buf.tobytes()).decode("ascii"),
+                           "kp": kp_list, "skeleton": skel})

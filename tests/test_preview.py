@@ -1,0 +1,199 @@
+"""Preview page: HTTP + WebSocket feed, per-client latest slots, and the page in headless Chromium."""
+
+import json
+import time
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+from websockets.sync.client import connect
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.daemon.preview import PreviewServer
+from mocapd.drivers.frame import Frame
+from mocapd.fitting.types import SMPL_PARENTS, BodyPose, Keypoints2p5D
+
+CAM = CameraModel("cam0", [[500, 0, 320], [0, 500, 240], [0, 0, 1]], np.zeros(5), (640, 480))
+
+
+def skeleton(arm_angle=0.0, z=3.0):
+    """24 joints in the camera frame (y down): a standing figure, the left arm at ``arm_angle``."""
+    J = np.zeros((24, 3))
+    J[0] = [0, 0, z]
+    for j, off in {1: [0.1, 0.1, 0], 2: [-0.1, 0.1, 0], 3: [0, -0.1, 0], 4: [0.1, 0.5, 0], 5: [-0.1, 0.5, 0],
+                   6: [0, -0.25, 0], 7: [0.1, 0.9, 0], 8: [-0.1, 0.9, 0], 9: [0, -0.4, 0], 10: [0.1, 0.95, 0.1],
+                   11: [-0.1, 0.95, 0.1], 12: [0, -0.6, 0], 13: [0.08, -0.55, 0], 14: [-0.08, -0.55, 0],
+                   15: [0, -0.75, 0], 16: [0.18, -0.55, 0], 17: [-0.18, -0.55, 0], 19: [-0.45, -0.55, 0],
+                   21: [-0.7, -0.55, 0], 23: [-0.8, -0.55, 0]}.items():
+        J[j] = J[0] + off
+    for j, n in ((18, 1), (20, 2), (22, 3)):  # left arm, rotated about the shoulder
+        r = 0.27 * n
+        J[j] = J[16] + [r * np.cos(arm_angle), -r * np.sin(arm_angle), 0]
+    return J
+
+
+def pose(seq=0, arm=0.0, tracking="tracking"):
+    J = skeleton(arm)
+    return BodyPose(time.monotonic_ns(), np.zeros((24, 3)), np.zeros(10), J[0], 1.0, J, np.zeros((26, 3)),
+                    tracking=tracking, frame="camera:cam0", seq=seq)
+
+
+def frame_and_kp():
+    img = np.zeros((480, 640, 3), np.uint8)
+    f = Frame("cam0", img, time.monotonic_ns(), camera_model=CAM)
+    uv = np.zeros((26, 2))
+    uv[0] = [100, 100]
+    conf = np.zeros(26)
+    conf[0] = 1.0
+    return f, Keypoints2p5D("cam0", f.timestamp_ns, uv, np.zeros(26), conf)
+
+
+@pytest.fixture
+def server():
+    pressed = []
+    s = PreviewServer(port=0, jpeg_fps=30, on_estop=lambda: pressed.append(time.monotonic())).start()
+    s.pressed = pressed
+    yield s
+    s.stop()
+
+
+def recv_type(ws, kind, timeout=5.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        m = json.loads(ws.recv(timeout=deadline - time.monotonic()))
+        if m["type"] == kind:
+            return m
+    raise TimeoutError(kind)
+
+
+def test_serves_page_and_refuses_other_paths(server):
+    html = urllib.request.urlopen(server.url).read().decode()
+    assert "<canvas id=\"view3d\"" in html and "app.js" in html
+    js = urllib.request.urlopen(server.url + "app.js")
+    assert js.headers["Content-Type"] in ("text/javascript", "application/javascript")
+    for bad in ("nope.js", "..%2F..%2Fetc%2Fpasswd", "../preview.py"):
+        with pytest.raises(urllib.error.HTTPError) as e:
+            urllib.request.urlopen(server.url + bad)
+        assert e.value.code == 404
+
+
+def test_feed_hello_pose_frame_and_estop(server):
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
+        hello = recv_type(ws, "hello")
+        assert hello["parents"] == SMPL_PARENTS.tolist() and hello["estop"] is False
+        server.publish_pose(pose(seq=7))
+        p = recv_type(ws, "pose")
+        assert p["seq"] == 7 and len(p["joints"]) == 24 and p["tracking"] == "tracking"
+        f, kp = frame_and_kp()
+        server.publish_frame(f, kp)
+        fr = recv_type(ws, "frame")
+        assert fr["camera"] == "cam0" and (fr["w"], fr["h"]) == (640, 480)
+        assert fr["kp"][0] == [100.0, 100.0, 1.0]
+        # the skeleton is the pose projected into this camera: pelvis at the image centre
+        assert fr["skeleton"][0] == pytest.approx([320.0, 240.0], abs=0.1)
+        ws.send(json.dumps({"type": "estop"}))
+        assert recv_type(ws, "estop")["latched"] is True
+    assert len(server.pressed) == 1 and server.estop_latched
+
+
+def test_nan_pose_is_not_sent(server):
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
+        recv_type(ws, "hello")
+        bad = pose(seq=1)
+        J = bad.joints_m.copy()
+        J[3] = np.nan
+        bad_pose = BodyPose(bad.timestamp_ns, np.full((24, 3), np.nan), bad.betas, bad.trans_m, 1.0, J,
+                            bad.keypoints_m, frame=bad.frame, seq=1)
+        server.publish_pose(bad_pose)
+        server.publish_pose(pose(seq=2))
+        assert recv_type(ws, "pose")["seq"] == 2
+
+
+def test_slow_client_does_not_hold_back_others(server):
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as _slow, \
+            connect(f"ws://127.0.0.1:{server.port}/ws") as fast:  # _slow never reads
+        recv_type(fast, "hello")
+        deadline = time.monotonic() + 5
+        while server.stats["clients"] < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        for i in range(3000):
+            server.publish_pose(pose(seq=i))
+        last = -1
+        while last != 2999:
+            last = recv_type(fast, "pose")["seq"]
+        assert last == 2999
+
+
+@pytest.fixture
+def browser():
+    from tests.cdp import Browser, chromium_path
+
+    if chromium_path() is None:
+        pytest.skip("chromium is not installed (.ci/system-deps installs Debian's package)")
+    b = Browser()
+    yield b
+    b.close()
+
+
+def canvas_pixel(b, canvas_id, x, y):
+    return b.evaluate(f"Array.from(document.getElementById('{canvas_id}').getContext('2d')"
+                      f".getImageData({x}, {y}, 1, 1).data)")
+
+
+def test_page_draws_feed_and_estop_reaches_daemon(server, browser, tmp_path):
+    browser.navigate(server.url)
+    browser.wait_for("document.getElementById('conn').textContent === 'live'")
+    f, kp = frame_and_kp()
+    p0 = pose(seq=1, arm=0.0)
+    # keep feeding, as a replay does, until the page has drawn both views
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline:
+        server.publish_pose(p0)
+        server.publish_frame(f, kp)
+        if browser.evaluate("!!document.getElementById('cam-cam0') && (window.__poses || 0) > 0 && "
+                            "document.getElementById('cam-cam0').width === 640"):
+            break
+        time.sleep(0.1)
+    time.sleep(0.5)
+    # keypoint drawn where it was detected (light blue), background elsewhere
+    r, g, bl, _ = canvas_pixel(browser, "cam-cam0", 100, 100)
+    assert bl > 180 and g > 150 and r < 140, (r, g, bl)
+    assert max(canvas_pixel(browser, "cam-cam0", 600, 50)[:3]) < 40
+    # fitted skeleton projected over the frame: pelvis→spine line through the image centre (amber)
+    r, g, bl, _ = canvas_pixel(browser, "cam-cam0", 320, 230)
+    assert r > 200 and g > 120 and bl < 80, (r, g, bl)
+    # the 3D view shows the body and changes with the pose
+    view_a = browser.evaluate("document.getElementById('view3d').toDataURL()")
+    for _ in range(20):
+        server.publish_pose(pose(seq=2, arm=1.2))
+        time.sleep(0.05)
+    time.sleep(0.3)
+    view_b = browser.evaluate("document.getElementById('view3d').toDataURL()")
+    assert view_a != view_b
+    lit = browser.evaluate("(() => { const d = document.getElementById('view3d').getContext('2d')"
+                           ".getImageData(0, 0, 640, 640).data; let n = 0; for (let i = 0; i < d.length; i += 4)"
+                           " if (d[i] > 150) n++; return n; })()")
+    assert lit > 200
+    assert "tracking" in browser.evaluate("document.getElementById('tracking').textContent")
+    browser.screenshot(tmp_path / "preview.png")
+    # a real click on the e-stop button reaches the daemon's callback and latches the page
+    rect = browser.evaluate("(() => { const r = document.getElementById('estop').getBoundingClientRect();"
+                            " return [r.x + r.width / 2, r.y + r.height / 2]; })()")
+    browser.click(*rect)
+    browser.wait_for("document.getElementById('estop').classList.contains('latched')")
+    assert len(server.pressed) == 1
+
+
+def test_page_reconnects_after_server_restart(browser):
+    s = PreviewServer(port=0).start()
+    port = s.port
+    browser.navigate(s.url)
+    browser.wait_for("document.getElementById('conn').textContent === 'live'")
+    s.stop()
+    browser.wait_for("document.getElementById('conn').textContent !== 'live'")
+    s2 = PreviewServer(port=port).start()
+    try:
+        browser.wait_for("document.getElementById('conn').textContent === 'live'", timeout=20)
+    finally:
+        s2.stop()
