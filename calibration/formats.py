@@ -1,0 +1,269 @@
+"""Calibration files: the anipose/Pose2Sim TOML layout and Qualisys ``.qca.txt``.
+
+TOML layout (anipose, Pose2Sim, FreeMoCap)::
+
+    [cam_0]                       # any table with a ``matrix`` key is a camera
+    name = "cam01"                # the camera's name (the table key is not used)
+    size = [1088, 1920]           # width, height in pixels
+    matrix = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+    distortions = [k1, k2, p1, p2]   # OpenCV order, 4, 5, 8, 12 or 14 values
+    rotation = [rx, ry, rz]       # Rodrigues vector, world -> camera
+    translation = [tx, ty, tz]    # metres, world -> camera (x_cam = R x_world + t)
+    fisheye = false
+
+    [metadata]                    # optional, free-form scalars
+    adjusted = false
+    error = 0.0
+
+We write the tables as ``cam_0, cam_1, ...`` (anipose's choice) with the name
+inside, so a camera called ``metadata`` (or any name that is not a bare TOML
+key) cannot clash with the ``[metadata]`` table. On reading, a table counts
+as a camera when it has a ``matrix`` key, whatever it is called (Pose2Sim
+writes ``[cam01]``), and ``[metadata]`` without ``matrix`` is metadata.
+
+Qualisys ``.qca.txt`` (the Pose2Sim demo's rig), see :func:`import_qca`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.daemon.errors import ConfigError
+
+QCA_SUBPIXELS = 64  # Qualisys stores intrinsics (and the sensor extent) in 1/64 pixel
+
+
+# --------------------------------------------------------------------------- API
+def load_calibration(path: str | Path) -> dict[str, CameraModel]:
+    """Cameras of a calibration file, by name, in file order.
+
+    ``*.qca.txt`` / ``*.qca`` files are read as Qualisys calibrations, anything
+    else as anipose/Pose2Sim TOML. Raises :class:`ConfigError` when the file is
+    missing or malformed.
+    """
+    return read_calibration(path)[0]
+
+
+def read_calibration(path: str | Path) -> tuple[dict[str, CameraModel], dict]:
+    """``(cameras, metadata)`` of a calibration file (see :func:`load_calibration`)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"calibration file not found: {p}")
+    name = p.name.lower()
+    if name.endswith(".qca.txt") or name.endswith(".qca"):
+        return import_qca(p), {"source": "qualisys", "file": p.name}
+    return read_toml(p)
+
+
+def read_toml(path: str | Path) -> tuple[dict[str, CameraModel], dict]:
+    """Read an anipose/Pose2Sim calibration TOML: ``(cameras, metadata)``."""
+    p = Path(path)
+    try:
+        doc = tomllib.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{p}: cannot read calibration TOML: {e}") from e
+    return calibration_from_dict(doc, str(p))
+
+
+def calibration_from_dict(doc: Mapping, source: str = "<calibration>") -> tuple[dict[str, CameraModel], dict]:
+    """Cameras and metadata of an already parsed calibration TOML document."""
+    cams: dict[str, CameraModel] = {}
+    meta: dict = {}
+    for key, table in doc.items():
+        if not isinstance(table, Mapping):
+            continue  # stray top-level scalar: not ours
+        if "matrix" not in table:
+            if key == "metadata":
+                meta = dict(table)
+            continue
+        cam = _camera_from_table(key, table, source)
+        if cam.name in cams:
+            raise ConfigError(f"{source}: [{key}]: camera name {cam.name!r} appears twice")
+        cams[cam.name] = cam
+    if not cams:
+        raise ConfigError(f"{source}: no camera table (a table with a 'matrix' key) found")
+    return cams, meta
+
+
+def save_calibration(cams: Mapping[str, CameraModel] | list[CameraModel], path: str | Path,
+                     metadata: Mapping | None = None) -> Path:
+    """Write cameras as anipose/Pose2Sim TOML (``[cam_0] ... [metadata]``); returns the path."""
+    p = Path(path)
+    text = dumps_toml(cams, metadata)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(p)
+    return p
+
+
+def dumps_toml(cams: Mapping[str, CameraModel] | list[CameraModel], metadata: Mapping | None = None) -> str:
+    """The TOML text :func:`save_calibration` writes."""
+    cam_list = list(cams.values()) if isinstance(cams, Mapping) else list(cams)
+    names = [c.name for c in cam_list]
+    if len(set(names)) != len(names):
+        raise ValueError(f"camera names must be unique, got {names}")
+    out: list[str] = []
+    for i, c in enumerate(cam_list):
+        rvec = cv2.Rodrigues(np.asarray(c.R, dtype=np.float64))[0].ravel()
+        K = c.K
+        out += [
+            f"[cam_{i}]",
+            f"name = {_toml_value(c.name)}",
+            f"size = [ {int(c.size_wh[0])}, {int(c.size_wh[1])} ]",
+            "matrix = [ " + ", ".join(_toml_value(list(map(float, row))) for row in K) + " ]",
+            f"distortions = {_toml_value([float(v) for v in c.dist])}",
+            f"rotation = {_toml_value([float(v) for v in rvec])}",
+            f"translation = {_toml_value([float(v) for v in c.t])}",
+            "fisheye = false",
+            "",
+        ]
+    meta = {"adjusted": False, "error": 0.0}
+    meta.update(dict(metadata or {}))
+    out.append("[metadata]")
+    for k, v in meta.items():
+        out.append(f"{_toml_key(str(k))} = {_toml_value(v)}")
+    return "\n".join(out) + "\n"
+
+
+# ------------------------------------------------------------------- Qualisys
+def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraModel]:
+    """Cameras of a Qualisys ``.qca.txt`` calibration (XML), in OpenCV conventions.
+
+    - ``<intrinsic>``: focal lengths and principal point are in 1/64 pixel
+      (``focalLengthU / 64`` = fx in pixels); the sensor extent likewise
+      (``sensorMaxU = 69568`` = 1087 px → width 1088). The principal point is
+      made relative to the ``fov_video`` window's top-left corner.
+    - Distortion ``radialDistortion1/2/3``, ``tangentalDistortion1/2`` are
+      taken as they are (OpenCV's k1, k2, k3, p1, p2), *not* divided by 64 as
+      Pose2Sim's converter does: the demo's checkerboards give k1 ≈ -0.050
+      where the file stores -0.046.
+    - ``<transform>``: r11..r33 read by columns give the camera's axes in the
+      world (camera → world rotation), x/y/z is the camera centre in mm.
+      Qualisys cameras look down their -z axis with y up; a π turn about the
+      camera x axis gives OpenCV's frame (z forward, y down).
+    - ``binning_factor`` (2 when filming 540p on a 1080p sensor) divides the
+      pixel quantities.
+
+    The world frame stays Qualisys' (z up, metres).
+    """
+    p = Path(path)
+    try:
+        root = ET.parse(p).getroot()
+    except (OSError, ET.ParseError) as e:
+        raise ConfigError(f"{p}: cannot read Qualisys calibration: {e}") from e
+    cams: dict[str, CameraModel] = {}
+    b = float(binning_factor)
+    for i, tag in enumerate(root.iter("camera")):
+        name = tag.get("serial") or f"cam{i + 1:02d}"
+        try:
+            intr = tag.find("intrinsic")
+            tr = tag.find("transform")
+            if intr is None or tr is None:
+                raise KeyError("intrinsic" if intr is None else "transform")
+            fov = tag.find("fov_video")
+            left = float(fov.get("left", 0)) if fov is not None else 0.0
+            top = float(fov.get("top", 0)) if fov is not None else 0.0
+            if fov is not None:
+                w = (float(fov.get("right")) - left + 1) / b
+                h = (float(fov.get("bottom")) - top + 1) / b
+            else:
+                w = (float(intr.get("sensorMaxU")) - float(intr.get("sensorMinU", 0))) / QCA_SUBPIXELS / b + 1
+                h = (float(intr.get("sensorMaxV")) - float(intr.get("sensorMinV", 0))) / QCA_SUBPIXELS / b + 1
+            fx = float(intr.get("focalLengthU")) / QCA_SUBPIXELS / b
+            fy = float(intr.get("focalLengthV")) / QCA_SUBPIXELS / b
+            cx = float(intr.get("centerPointU")) / QCA_SUBPIXELS / b - left / b
+            cy = float(intr.get("centerPointV")) / QCA_SUBPIXELS / b - top / b
+            skew = float(intr.get("skew", 0.0)) / QCA_SUBPIXELS / b
+            k1 = float(intr.get("radialDistortion1", 0.0))
+            k2 = float(intr.get("radialDistortion2", 0.0))
+            k3 = float(intr.get("radialDistortion3", 0.0))
+            p1 = float(intr.get("tangentalDistortion1", 0.0))
+            p2 = float(intr.get("tangentalDistortion2", 0.0))
+            r = [float(tr.get(f"r{a}{c}")) for a in (1, 2, 3) for c in (1, 2, 3)]
+            centre_m = np.array([float(tr.get(k)) for k in ("x", "y", "z")]) / 1000.0
+        except (KeyError, TypeError, ValueError) as e:
+            raise ConfigError(f"{p}: camera {name!r}: missing or bad value: {e}") from e
+        # r11 r12 r13 are the first column: camera → world rotation.
+        R_c2w_qtm = np.array(r).reshape(3, 3).T
+        R_qtm2cv = np.diag([1.0, -1.0, -1.0])  # π about the camera x axis
+        R_w2c = R_qtm2cv @ R_c2w_qtm.T
+        R_w2c = _nearest_rotation(R_w2c)
+        t = -R_w2c @ centre_m
+        K = np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        dist = np.array([k1, k2, p1, p2, k3])
+        cams[name] = CameraModel(name=name, K=K, dist=dist, size_wh=(round(w), round(h)), R=R_w2c, t=t)
+    if not cams:
+        raise ConfigError(f"{p}: no <camera> in Qualisys calibration")
+    return cams
+
+
+# ------------------------------------------------------------------- helpers
+def _camera_from_table(key: str, table: Mapping, source: str) -> CameraModel:
+    where = f"{source}: [{key}]"
+    try:
+        name = str(table.get("name", key))
+        K = np.array(table["matrix"], dtype=np.float64)
+        size = table.get("size")
+        if size is None:  # no size: assume the principal point is central
+            size = (2 * K[0, 2] + 1, 2 * K[1, 2] + 1)
+        size_wh = (round(float(size[0])), round(float(size[1])))
+        dist = np.array(table.get("distortions", [0.0, 0.0, 0.0, 0.0]), dtype=np.float64).ravel()
+        rvec = np.array(table.get("rotation", [0.0, 0.0, 0.0]), dtype=np.float64)
+        if rvec.shape == (3, 3):  # some writers store the matrix itself
+            R = rvec
+        else:
+            R = cv2.Rodrigues(rvec.reshape(3))[0]
+        t = np.array(table.get("translation", [0.0, 0.0, 0.0]), dtype=np.float64).ravel()
+        if bool(table.get("fisheye", False)):
+            raise ConfigError(f"{where}: fisheye cameras are not supported")
+        return CameraModel(name=name, K=K, dist=dist, size_wh=size_wh, R=R, t=t)
+    except ConfigError:
+        raise
+    except (KeyError, TypeError, ValueError, cv2.error) as e:
+        raise ConfigError(f"{where}: bad camera table: {e}") from e
+
+
+def _nearest_rotation(M: np.ndarray) -> np.ndarray:
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        U[:, -1] *= -1
+        R = U @ Vt
+    return R
+
+
+def _toml_key(k: str) -> str:
+    if k and all(ch.isalnum() or ch in "_-" for ch in k) and k.isascii():
+        return k
+    return json.dumps(k)
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool | np.bool_):
+        return "true" if v else "false"
+    if isinstance(v, int | np.integer):
+        return str(int(v))
+    if isinstance(v, float | np.floating):
+        f = float(v)
+        if math.isnan(f):
+            return "nan"
+        if math.isinf(f):
+            return "inf" if f > 0 else "-inf"
+        return repr(f)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, list | tuple | np.ndarray):
+        return "[ " + ", ".join(_toml_value(x) for x in v) + " ]"
+    if v is None:
+        return '""'
+    raise TypeError(f"cannot write {type(v).__name__} to calibration TOML")

@@ -1,0 +1,219 @@
+"""Multi-view triangulation: confidence-weighted DLT with outlier views dropped.
+
+Pixels are undistorted first (each camera's own distortion model), then the
+linear system is built in normalised image coordinates, one pair of rows per
+view weighted by that view's confidence. Outlier views are found by
+consensus over view pairs (an exhaustive RANSAC: C ≤ ~10 cameras gives at most
+45 pairs, all solved at once for every point): each pair's triangulation is
+scored by how many views reproject within ``max_error_px`` and by their
+weighted error; the best pair's inliers are solved again with every inlier
+view, and a few Gauss-Newton steps then minimise the weighted reprojection
+error itself. Everything is batched over the N points.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+import numpy as np
+
+from mocapd.calibration.camera import CameraModel
+
+
+def undistort_views(cams: list[CameraModel], uv_px: np.ndarray) -> np.ndarray:
+    """(C, N, 2) distorted pixels → (C, N, 2) normalised coordinates; NaN stays NaN."""
+    uv = np.asarray(uv_px, dtype=np.float64)
+    out = np.full(uv.shape, np.nan)
+    for c, cam in enumerate(cams):
+        ok = np.isfinite(uv[c]).all(-1)
+        if ok.any():
+            out[c, ok] = cam.undistort_points(uv[c, ok])
+    return out
+
+
+def _extrinsics(cams: list[CameraModel]) -> np.ndarray:
+    """(C, 3, 4) [R | t] of every camera."""
+    return np.stack([np.hstack([c.R, c.t[:, None]]) for c in cams])
+
+
+def _dlt(Rt: np.ndarray, xn: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted DLT. Rt (C,3,4), xn (C,N,2) normalised, w (C,N) ≥ 0 → (N,3) (NaN if degenerate)."""
+    x = np.nan_to_num(xn[..., 0])
+    y = np.nan_to_num(xn[..., 1])
+    P1, P2, P3 = Rt[:, 0], Rt[:, 1], Rt[:, 2]  # (C, 4)
+    rows_x = x[..., None] * P3[:, None, :] - P1[:, None, :]  # (C, N, 4)
+    rows_y = y[..., None] * P3[:, None, :] - P2[:, None, :]
+    A = np.concatenate([rows_x * w[..., None], rows_y * w[..., None]], axis=0)  # (2C, N, 4)
+    A = np.transpose(A, (1, 0, 2))  # (N, 2C, 4)
+    _, _, Vt = np.linalg.svd(A)
+    X = Vt[:, -1, :]  # (N, 4)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xyz = X[:, :3] / X[:, 3:4]
+    bad = (np.abs(X[:, 3]) < 1e-12) | ((w > 0).sum(0) < 2)
+    xyz[bad] = np.nan
+    return xyz
+
+
+def _residuals_px(Rt: np.ndarray, f_px: np.ndarray, xyz: np.ndarray, xn: np.ndarray):
+    """Per-view reprojection error in (approximate) pixels and depth: (C,N), (C,N)."""
+    Xc = np.einsum("cij,nj->cni", Rt[:, :, :3], xyz) + Rt[:, None, :, 3]  # (C, N, 3)
+    z = Xc[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = Xc[..., :2] / z[..., None]
+    err = np.linalg.norm(proj - xn, axis=-1) * f_px[:, None]
+    return err, z
+
+
+def _gauss_newton(Rt, xn, w, xyz, iters: int):
+    """Minimise sum_c w_c |proj_c(X) - x_c|^2 over X, batched over N (few iterations)."""
+    R = Rt[:, :, :3]
+    for _ in range(iters):
+        Xc = np.einsum("cij,nj->cni", R, xyz) + Rt[:, None, :, 3]
+        z = Xc[..., 2]
+        z_safe = np.where(np.abs(z) < 1e-9, 1e-9, z)
+        p = Xc[..., :2] / z_safe[..., None]
+        r = np.nan_to_num(p - xn)  # (C, N, 2)
+        # d proj / d Xc = [[1/z, 0, -x/z^2], [0, 1/z, -y/z^2]]
+        J_c = np.zeros(Xc.shape[:2] + (2, 3))
+        J_c[..., 0, 0] = 1 / z_safe
+        J_c[..., 1, 1] = 1 / z_safe
+        J_c[..., 0, 2] = -p[..., 0] / z_safe
+        J_c[..., 1, 2] = -p[..., 1] / z_safe
+        J = np.einsum("cnab,cbk->cnak", J_c, R)  # (C, N, 2, 3)
+        ww = (w**2)[..., None, None]
+        H = np.einsum("cnak,cnal->nkl", J * ww, J) + 1e-12 * np.eye(3)
+        g = np.einsum("cnak,cna->nk", J * ww, r)
+        try:
+            dx = np.linalg.solve(H, -g[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            break
+        dx = np.where(np.isfinite(dx), dx, 0.0)
+        xyz = xyz + dx
+        if np.nanmax(np.abs(dx), initial=0.0) < 1e-10:
+            break
+    return xyz
+
+
+def triangulate(
+    cams: list[CameraModel],
+    uv: np.ndarray,
+    conf: np.ndarray | None = None,
+    min_views: int = 2,
+    max_error_px: float = 25.0,
+    min_conf: float = 0.0,
+    refine_iters: int = 3,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Triangulate N points seen by C cameras.
+
+    cams: C camera models (world → camera extrinsics).
+    uv: (C, N, 2) distorted pixels; NaN = not seen.
+    conf: (C, N) confidence in [0, 1] (None = all 1); a view with conf ≤ min_conf is unused.
+    min_views: fewer consistent views than this → the point is NaN with confidence 0.
+    max_error_px: a view whose reprojection error exceeds this is an outlier.
+    refine_iters: Gauss-Newton steps on the weighted reprojection error after the DLT.
+
+    Returns ``xyz (N, 3)`` world metres (NaN where not triangulated), ``conf (N,)``
+    the mean confidence of the views used (0 where not triangulated), and
+    ``used (C, N)`` bool, the views that went into each point.
+    """
+    C = len(cams)
+    uv = np.asarray(uv, dtype=np.float64)
+    if uv.ndim == 2:
+        uv = uv[:, None, :]
+    if uv.shape[0] != C or uv.shape[-1] != 2:
+        raise ValueError(f"uv must be (C={C}, N, 2), got {uv.shape}")
+    N = uv.shape[1]
+    w = np.ones((C, N)) if conf is None else np.asarray(conf, dtype=np.float64).reshape(C, N)
+    w = np.where(np.isfinite(w), w, 0.0)
+    xn = undistort_views(cams, uv)
+    valid = np.isfinite(xn).all(-1) & (w > min_conf)
+    w = np.where(valid, w, 0.0)
+    min_views = max(2, int(min_views))
+    Rt = _extrinsics(cams)
+    f_px = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams])
+
+    xyz = np.full((N, 3), np.nan)
+    used = np.zeros((C, N), dtype=bool)
+    n_valid = valid.sum(0)
+    todo = n_valid >= min_views
+    if not todo.any() or C < 2:
+        return xyz, np.zeros(N), used
+
+    # 1. all valid views together; points whose views all agree are done.
+    X_all = _dlt(Rt, xn, w)
+    err, z = _residuals_px(Rt, f_px, X_all, xn)
+    ok_view = (err < max_error_px) & (z > 0) & valid
+    agree = todo & (ok_view == valid).all(0)
+    inl = np.where(agree[None], valid, False)
+
+    # 2. consensus over view pairs for the others.
+    rest = todo & ~agree
+    if rest.any():
+        idx = np.flatnonzero(rest)
+        best_n = np.full(idx.size, -1)
+        best_cost = np.full(idx.size, np.inf)
+        best_inl = np.zeros((C, idx.size), dtype=bool)
+        xr, wr, vr = xn[:, idx], w[:, idx], valid[:, idx]
+        for a, b in combinations(range(C), 2):
+            wp = np.zeros_like(wr)
+            wp[a], wp[b] = wr[a], wr[b]
+            pair_ok = vr[a] & vr[b]
+            if not pair_ok.any():
+                continue
+            Xp = _dlt(Rt, xr, wp)
+            e, zz = _residuals_px(Rt, f_px, Xp, xr)
+            il = (e < max_error_px) & (zz > 0) & vr & pair_ok[None]
+            n = il.sum(0)
+            cost = np.where(il, wr * np.minimum(e, max_error_px), 0).sum(0) / np.maximum(
+                np.where(il, wr, 0).sum(0), 1e-12)
+            better = pair_ok & ((n > best_n) | ((n == best_n) & (cost < best_cost)))
+            best_n = np.where(better, n, best_n)
+            best_cost = np.where(better, cost, best_cost)
+            best_inl[:, better] = il[:, better]
+        inl[:, idx] = best_inl
+    enough = inl.sum(0) >= min_views
+    inl &= enough[None]
+
+    # 3. final weighted solve on the inliers, then Gauss-Newton.
+    wi = np.where(inl, w, 0.0)
+    if enough.any():
+        sel = np.flatnonzero(enough)
+        Xf = _dlt(Rt, xn[:, sel], wi[:, sel])
+        if refine_iters > 0:
+            Xg = _gauss_newton(Rt, xn[:, sel], wi[:, sel], Xf, refine_iters)
+            Xf = np.where(np.isfinite(Xg).all(-1, keepdims=True), Xg, Xf)
+        xyz[sel] = Xf
+    used = inl & np.isfinite(xyz).all(-1)[None]
+    n_used = used.sum(0)
+    conf_out = np.where(n_used >= min_views, np.where(used, w, 0).sum(0) / np.maximum(n_used, 1), 0.0)
+    xyz[n_used < min_views] = np.nan
+    return xyz, conf_out, used
+
+
+def reprojection_error(
+    cams: list[CameraModel], xyz: np.ndarray, uv: np.ndarray, conf: np.ndarray | None = None
+) -> np.ndarray:
+    """(C, N) pixel distance between the (distorted) projection of xyz (N, 3) and uv (C, N, 2).
+
+    NaN where the point or the observation is missing, or conf (C, N) is 0.
+    """
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    uv = np.asarray(uv, dtype=np.float64).reshape(len(cams), -1, 2)
+    err = np.full(uv.shape[:2], np.nan)
+    okp = np.isfinite(xyz).all(-1)
+    for c, cam in enumerate(cams):
+        m = okp & np.isfinite(uv[c]).all(-1)
+        if conf is not None:
+            m &= np.asarray(conf, dtype=np.float64).reshape(len(cams), -1)[c] > 0
+        if m.any():
+            err[c, m] = np.linalg.norm(cam.project(xyz[m]) - uv[c, m], axis=-1)
+    return err
+
+
+def triangulate_frames(cams, uv: np.ndarray, conf: np.ndarray | None = None, **kw):
+    """Batch over frames: uv (C, T, K, 2), conf (C, T, K) → xyz (T, K, 3), conf (T, K), used (C, T, K)."""
+    uv = np.asarray(uv, dtype=np.float64)
+    C, T, K = uv.shape[:3]
+    cf = None if conf is None else np.asarray(conf).reshape(C, T * K)
+    xyz, c_out, used = triangulate(cams, uv.reshape(C, T * K, 2), cf, **kw)
+    return xyz.reshape(T, K, 3), c_out.reshape(T, K), used.reshape(C, T, K)
