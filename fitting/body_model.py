@@ -1,0 +1,491 @@
+"""SMPL-layout body models in numpy: the npz format, linear blend skinning, O(joints) keypoints.
+
+The body-model file (``.npz``, read with ``allow_pickle=False``)
+----------------------------------------------------------------
+==================  ==================  ===========================================
+key                 shape / dtype       meaning
+==================  ==================  ===========================================
+``kind``            str                 ``"mocapd-body-model"``
+``format_version``  int                 1
+``name``            str                 e.g. ``"open"``
+``v_template``      (V, 3) float        rest-pose vertices, metres, y up, facing +z
+``shapedirs``       (V, 3, B) float     shape blend shapes (per unit beta)
+``posedirs``        (V, 3, 207) float   optional pose blend shapes (SMPL layout)
+``J_regressor``     (24, V) float       joints as linear functions of vertices
+``weights``         (V, 24) float       skinning weights, rows sum to 1
+``parents``         (24,) int           SMPL parents, root = -1
+``faces``           (F, 3) int          triangles
+``kp_regressor``    (26, V) float       Halpe-26 keypoints from vertices
+``joint_names``     (24,) str           optional
+``keypoint_names``  (26,) str           optional
+``licence``         str                 optional, free text
+``provenance``      str                 optional, free text (JSON)
+==================  ==================  ===========================================
+
+Forward pass (SMPL's, numbered as in the code below)::
+
+    1. v_shaped = v_template + shapedirs . betas           (T?, V, 3)
+    2. J        = J_regressor @ v_shaped                    (T?, 24, 3)
+    3. R        = rodrigues(pose)                           (T, 24, 3, 3)
+    4. v_posed  = v_shaped + posedirs . (R[1:] - I)         (only with posedirs)
+    5. forward kinematics: global rotations G_j, posed joints P_j
+    6. skinning transforms A_j(x) = G_j (x - J_j) + P_j
+    7. v        = sum_j weights[:, j] A_j(v_posed)
+    8. out      = scale * v + trans
+
+Keypoints without a skinning pass: ``kp_k = sum_i K_ki v_i`` and v_i is a
+weight-blend of the A_j, so ``kp_k = sum_j (G_j p_kj + (P_j - G_j J_j) c_kj)``
+with ``c_kj = sum_i K_ki w_ij`` and ``p_kj = sum_i K_ki w_ij v_i`` — fixed
+joint-frame offsets (``p_kj`` linear in betas, precomputed as a template part
+plus a shape part). Only the (keypoint, joint) pairs with a non-zero ``c_kj``
+are kept (a few per keypoint), so a frame costs ~100 3x3 products. With
+posedirs the pose-blend offsets of step 4 enter the same sum through a
+precomputed per-pair (3, 207) matrix, so keypoints stay EXACTLY equal to
+``kp_regressor @ vertices`` (cost ~100 x 621 MACs, still no per-vertex work).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mocapd.daemon.errors import ModelError
+from mocapd.fitting.rotations import rotvec_to_rotmat
+from mocapd.fitting.types import HALPE_26, HALPE_BONES, N_JOINTS, N_KP, SMPL_JOINTS
+
+__all__ = ["BodyModel", "KeypointPairs", "load_body_model", "save_body_model", "OPEN_BODY_PATH"]
+
+FORMAT_KIND = "mocapd-body-model"
+FORMAT_VERSION = 1
+OPEN_BODY_PATH = Path(__file__).resolve().parent.parent / "models" / "open_body.npz"
+_N_POSE_FEAT = (N_JOINTS - 1) * 9  # 207
+
+
+@dataclass(frozen=True)
+class KeypointPairs:
+    """The O(joints) keypoint structure: ``kp[k] += G[j] @ p + (P[j] - G[j] @ J[j]) * c``
+    summed over pairs ``(k, j)``.
+
+    kp_index, joint_index: (N,) int — the pair's keypoint and joint.
+    c: (N,) — summed skinning weight of the pair (sums to 1 per keypoint).
+    p_template: (N, 3), p_dirs: (N, 3, B) — weighted rest-pose vertex sum,
+        ``p = p_template + p_dirs @ betas``.
+    p_posedirs: (N, 3, 207) or None — same sum over posedirs.
+    scatter: (26, N) 0/1 — sums pair contributions into keypoints.
+    """
+
+    kp_index: np.ndarray
+    joint_index: np.ndarray
+    c: np.ndarray
+    p_template: np.ndarray
+    p_dirs: np.ndarray
+    p_posedirs: np.ndarray | None
+    scatter: np.ndarray  # (26, N) 0/1: sums pair contributions into keypoints
+
+
+class BodyModel:
+    """An SMPL-layout body model with numpy forward passes.
+
+    Poses: (T, 72) / (T, 24, 3) local axis-angle, or one pose (72,) / (24, 3)
+    (then T = 1). betas: (B',) or (T, B') with B' <= B (missing ones are 0).
+    trans: (3,) or (T, 3). scale: scalar or (T,). Posed point =
+    scale * model-space point + trans. Every output has a leading T axis.
+    """
+
+    def __init__(
+        self,
+        v_template,
+        shapedirs,
+        J_regressor,
+        weights,
+        parents,
+        faces,
+        kp_regressor,
+        posedirs=None,
+        name: str = "body",
+        joint_names=SMPL_JOINTS,
+        keypoint_names=HALPE_26,
+        meta: dict | None = None,
+    ) -> None:
+        f = np.float64
+        self.v_template = np.ascontiguousarray(v_template, dtype=f)
+        V = self.v_template.shape[0]
+        sd = np.asarray(shapedirs, dtype=f)
+        if sd.ndim == 2:  # (V*3, B) flat
+            sd = sd.reshape(V, 3, -1)
+        self.shapedirs = np.ascontiguousarray(sd)
+        self.J_regressor = _dense(J_regressor, f)
+        self.weights = _dense(weights, f)
+        self.parents = np.asarray(parents, dtype=np.int64).copy()
+        self.parents[self.parents >= 2**31] = -1  # SMPL pkl: root parent 4294967295
+        self.faces = np.asarray(faces, dtype=np.int64)
+        self.kp_regressor = _dense(kp_regressor, f)
+        if posedirs is not None:
+            pd = np.asarray(posedirs, dtype=f)
+            if pd.ndim == 2:
+                pd = pd.reshape(V, 3, -1)
+            posedirs = np.ascontiguousarray(pd) if np.any(pd) else None
+        self.posedirs = posedirs
+        self.name = str(name)
+        self.joint_names = tuple(str(n) for n in joint_names)
+        self.keypoint_names = tuple(str(n) for n in keypoint_names)
+        self.meta = dict(meta or {})
+        self._validate()
+        # precomputed: joints of the template and per beta
+        self._J_template = self.J_regressor @ self.v_template  # (24, 3)
+        self._J_dirs = np.einsum("jv,vcb->jcb", self.J_regressor, self.shapedirs)  # (24, 3, B)
+        self.kp_pairs = self._build_pairs()
+        depth = np.zeros(N_JOINTS, dtype=np.int64)
+        for j in range(1, N_JOINTS):
+            depth[j] = depth[self.parents[j]] + 1
+        self._levels = [
+            (np.nonzero(depth == d)[0], self.parents[depth == d]) for d in range(1, depth.max() + 1)
+        ]
+
+    # ------------------------------------------------------------------ checks
+    @property
+    def n_betas(self) -> int:
+        return self.shapedirs.shape[2]
+
+    @property
+    def n_vertices(self) -> int:
+        return self.v_template.shape[0]
+
+    def _validate(self) -> None:
+        V = self.n_vertices
+        checks = [
+            (self.v_template.shape == (V, 3), f"v_template {self.v_template.shape}"),
+            (self.shapedirs.shape[:2] == (V, 3), f"shapedirs {self.shapedirs.shape}"),
+            (self.J_regressor.shape == (N_JOINTS, V), f"J_regressor {self.J_regressor.shape}"),
+            (self.weights.shape == (V, N_JOINTS), f"weights {self.weights.shape}"),
+            (self.parents.shape == (N_JOINTS,), f"parents {self.parents.shape}"),
+            (self.faces.ndim == 2 and self.faces.shape[1] == 3, f"faces {self.faces.shape}"),
+            (self.kp_regressor.shape == (N_KP, V), f"kp_regressor {self.kp_regressor.shape}"),
+            (
+                self.posedirs is None or self.posedirs.shape == (V, 3, _N_POSE_FEAT),
+                "posedirs " + str(None if self.posedirs is None else self.posedirs.shape),
+            ),
+        ]
+        bad = [msg for ok, msg in checks if not ok]
+        if bad:
+            raise ModelError(f"body model {self.name!r}: bad array shapes: {', '.join(bad)}")
+        if self.parents[0] != -1 or np.any(self.parents[1:] >= np.arange(1, N_JOINTS)):
+            raise ModelError(f"body model {self.name!r}: parents must be topologically ordered")
+        if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= V):
+            raise ModelError(f"body model {self.name!r}: face index out of range")
+        for nm in ("v_template", "shapedirs", "J_regressor", "weights", "kp_regressor"):
+            if not np.all(np.isfinite(getattr(self, nm))):
+                raise ModelError(f"body model {self.name!r}: {nm} has NaN/inf")
+
+    def _build_pairs(self) -> KeypointPairs:
+        K, W = self.kp_regressor, self.weights
+        C = K @ W  # (26, 24) summed weight per (keypoint, joint)
+        # every vertex a keypoint touches contributes; keep pairs with any weight
+        mask = np.abs(C) > 1e-12
+        mask |= (np.abs(K) @ np.abs(W)) > 1e-12
+        kp_idx, j_idx = np.nonzero(mask)
+        # p_kj = sum_i K_ki w_ij v_i
+        KW = K[kp_idx] * W[:, j_idx].T  # (N, V)
+        p_t = KW @ self.v_template
+        p_d = np.einsum("nv,vcb->ncb", KW, self.shapedirs)
+        p_p = None if self.posedirs is None else np.einsum("nv,vcp->ncp", KW, self.posedirs)
+        scatter = np.zeros((N_KP, kp_idx.size))
+        scatter[kp_idx, np.arange(kp_idx.size)] = 1.0
+        return KeypointPairs(kp_idx, j_idx, C[kp_idx, j_idx], p_t, p_d, p_p, scatter)
+
+    # ------------------------------------------------------------------ inputs
+    def _betas(self, betas, T: int | None = None) -> np.ndarray:
+        """-> (B,) or (T, B) float64, padded with zeros."""
+        B = self.n_betas
+        if betas is None:
+            return np.zeros(B)
+        b = np.asarray(betas, dtype=np.float64)
+        if b.shape[-1] > B:
+            raise ValueError(f"{b.shape[-1]} betas given, the model has {B}")
+        if b.shape[-1] < B:
+            b = np.concatenate([b, np.zeros(b.shape[:-1] + (B - b.shape[-1],))], -1)
+        if b.ndim == 2 and T is not None and b.shape[0] not in (1, T):
+            raise ValueError(f"betas {b.shape} do not match T={T}")
+        if b.ndim == 2 and b.shape[0] == 1:
+            b = b[0]
+        return b
+
+    @staticmethod
+    def _poses(poses) -> np.ndarray:
+        p = np.asarray(poses, dtype=np.float64)
+        if p.shape == (N_JOINTS * 3,) or p.shape == (N_JOINTS, 3):
+            p = p.reshape(1, N_JOINTS, 3)
+        elif p.ndim == 2 and p.shape[1] == N_JOINTS * 3:
+            p = p.reshape(-1, N_JOINTS, 3)
+        elif not (p.ndim == 3 and p.shape[1:] == (N_JOINTS, 3)):
+            raise ValueError(f"poses must be (T,72), (72,), (T,24,3) or (24,3); got {p.shape}")
+        return p
+
+    @staticmethod
+    def _trans_scale(T: int, trans, scale) -> tuple[np.ndarray | None, np.ndarray | None]:
+        t = None if trans is None else np.broadcast_to(np.asarray(trans, np.float64), (T, 3))
+        s = None if scale is None else np.broadcast_to(np.asarray(scale, np.float64), (T,))
+        return t, s
+
+    @staticmethod
+    def _place(x: np.ndarray, t, s) -> np.ndarray:
+        """x (T, N, 3) model space -> scale * x + trans."""
+        if s is not None:
+            x = x * s[:, None, None]
+        if t is not None:
+            x = x + t[:, None, :]
+        return x
+
+    # -------------------------------------------------------------- rest pose
+    def shaped_vertices(self, betas=None) -> np.ndarray:
+        """Rest-pose vertices for ``betas``: (V, 3), or (T, V, 3) for (T, B) betas."""
+        b = self._betas(betas)
+        return self.v_template + self.shapedirs @ b if b.ndim == 1 else (
+            self.v_template + np.einsum("vcb,tb->tvc", self.shapedirs, b)
+        )  # fmt: skip
+
+    def rest_joints(self, betas=None) -> np.ndarray:
+        """Rest-pose joint positions (24, 3) (or (T, 24, 3) for (T, B) betas), model space."""
+        b = self._betas(betas)
+        if b.ndim == 1:
+            return self._J_template + self._J_dirs @ b
+        return self._J_template + np.einsum("jcb,tb->tjc", self._J_dirs, b)
+
+    def rest_keypoints(self, betas=None) -> np.ndarray:
+        """Rest-pose (zero pose) keypoints (26, 3), model space."""
+        return self.keypoints(np.zeros(N_JOINTS * 3), betas=self._betas(betas))[0]
+
+    def stature_m(self, betas=None) -> float:
+        """Standing height in the rest T-pose: top of the head to the lowest sole vertex (m)."""
+        v = self.shaped_vertices(self._betas(betas))
+        return float(v[:, 1].max() - v[:, 1].min())
+
+    def bone_lengths(self, betas=None) -> np.ndarray:
+        """(24,) distance of each rest joint from its parent (0 for the root), metres."""
+        J = self.rest_joints(betas)
+        d = np.zeros(N_JOINTS)
+        d[1:] = np.linalg.norm(J[1:] - J[self.parents[1:]], axis=-1)
+        return d
+
+    def keypoint_bone_lengths(self, betas=None, bones=HALPE_BONES) -> np.ndarray:
+        """(len(bones),) rest-pose distances between keypoint pairs (default: HALPE_BONES)."""
+        kp = self.rest_keypoints(betas)
+        b = np.asarray(bones, dtype=np.int64)
+        return np.linalg.norm(kp[b[:, 1]] - kp[b[:, 0]], axis=-1)
+
+    # ---------------------------------------------------------- forward passes
+    def forward_kinematics(self, rotmats: np.ndarray, rest_joints: np.ndarray):
+        """Local rotations (T, 24, 3, 3) + rest joints (24, 3) or (T, 24, 3) ->
+        (global rotations (T, 24, 3, 3), posed joints (T, 24, 3)), model space."""
+        T = rotmats.shape[0]
+        J = np.broadcast_to(rest_joints, (T, N_JOINTS, 3))
+        G = np.empty((T, N_JOINTS, 3, 3))
+        P = np.empty((T, N_JOINTS, 3))
+        G[:, 0] = rotmats[:, 0]
+        P[:, 0] = J[:, 0]
+        # one vectorised step per tree level (9 levels for SMPL instead of 23 joints)
+        for js, ps in self._levels:
+            Gp = G[:, ps]
+            G[:, js] = Gp @ rotmats[:, js]
+            P[:, js] = (Gp @ (J[:, js] - J[:, ps])[..., None])[..., 0] + P[:, ps]
+        return G, P
+
+    def _prepare(self, poses, betas):
+        p = self._poses(poses)
+        T = p.shape[0]
+        b = self._betas(betas, T)
+        R = rotvec_to_rotmat(p)  # 3. (T, 24, 3, 3)
+        J = self.rest_joints(b)  # 2. (24, 3) or (T, 24, 3)
+        G, P = self.forward_kinematics(R, J)  # 5.
+        return T, b, R, J, G, P
+
+    def joints(self, poses, betas=None, trans=None, scale=None) -> np.ndarray:
+        """Posed joints (T, 24, 3)."""
+        T, _, _, _, _, P = self._prepare(poses, betas)
+        t, s = self._trans_scale(T, trans, scale)
+        return self._place(P, t, s)
+
+    def global_transforms(self, poses, betas=None, trans=None, scale=None) -> np.ndarray:
+        """(T, 24, 4, 4) world pose of each joint's frame: rotation block = global
+        rotation (no scale), translation = posed joint position (scale and trans applied)."""
+        T, _, _, _, G, P = self._prepare(poses, betas)
+        t, s = self._trans_scale(T, trans, scale)
+        M = np.zeros((T, N_JOINTS, 4, 4))
+        M[:, :, :3, :3] = G
+        M[:, :, :3, 3] = self._place(P, t, s)
+        M[:, :, 3, 3] = 1.0
+        return M
+
+    def vertices(self, poses, betas=None, trans=None, scale=None) -> np.ndarray:
+        """Skinned vertices (T, V, 3) — the full LBS pass."""
+        T, b, R, J, G, P = self._prepare(poses, betas)
+        v = self.shaped_vertices(b)  # 1. (V, 3) or (T, V, 3)
+        v = np.broadcast_to(v, (T,) + self.v_template.shape)
+        if self.posedirs is not None:  # 4.
+            pf = (R[:, 1:] - np.eye(3)).reshape(T, _N_POSE_FEAT)
+            v = v + np.einsum("vcp,tp->tvc", self.posedirs, pf)
+        # 6. A_j = [G_j | P_j - G_j J_j]
+        Jb = np.broadcast_to(J, (T, N_JOINTS, 3))
+        A = np.concatenate([G, (P - np.einsum("tjab,tjb->tja", G, Jb))[..., None]], -1)
+        # 7. per-vertex blended transform (T, V, 3, 4)
+        Tv = np.einsum("vj,tjab->tvab", self.weights, A)
+        out = np.einsum("tvab,tvb->tva", Tv[..., :3], v) + Tv[..., 3]
+        t, s = self._trans_scale(T, trans, scale)
+        return self._place(out, t, s)
+
+    def keypoints(self, poses, betas=None, trans=None, scale=None) -> np.ndarray:
+        """Posed keypoints (T, 26, 3) == kp_regressor @ vertices(...), in O(joints)."""
+        T, b, R, J, G, P = self._prepare(poses, betas)
+        return self.keypoints_from_fk(G, P, J, b, R if self.posedirs is not None else None,
+                                      trans=trans, scale=scale)  # fmt: skip
+
+    def keypoints_from_fk(self, G, P, J, betas, rotmats=None, trans=None, scale=None):
+        """Keypoints (T, 26, 3) from forward-kinematics results.
+
+        G: (T, 24, 3, 3) global rotations; P: (T, 24, 3) posed joints; J: (24, 3)
+        or (T, 24, 3) rest joints; betas (B,) or (T, B) (already padded);
+        rotmats: local rotations (T, 24, 3, 3), needed only with posedirs.
+        """
+        T = G.shape[0]
+        pr = self.kp_pairs
+        j = pr.joint_index
+        b = np.asarray(betas, dtype=np.float64)
+        if b.ndim == 1:
+            p = pr.p_template + pr.p_dirs @ b  # (N, 3)
+            p = np.broadcast_to(p, (T,) + p.shape)
+        else:
+            p = pr.p_template + np.einsum("ncb,tb->tnc", pr.p_dirs, b)
+        if pr.p_posedirs is not None:
+            if rotmats is None:
+                raise ValueError("this model has posedirs: pass the local rotations")
+            pf = (rotmats[:, 1:] - np.eye(3)).reshape(T, _N_POSE_FEAT)
+            p = p + np.einsum("ncq,tq->tnc", pr.p_posedirs, pf)
+        Jb = np.broadcast_to(J, (T, N_JOINTS, 3))
+        Gj = G[:, j]  # (T, N, 3, 3)
+        # G_j p + (P_j - G_j J_j) c = G_j (p - c J_j) + c P_j
+        q = p - pr.c[None, :, None] * Jb[:, j]
+        contrib = np.einsum("tnab,tnb->tna", Gj, q) + pr.c[None, :, None] * P[:, j]
+        out = np.einsum("kn,tnc->tkc", pr.scatter, contrib)
+        t, s = self._trans_scale(T, trans, scale)
+        return self._place(out, t, s)
+
+    # ------------------------------------------------------------------- i/o
+    def to_arrays(self) -> dict:
+        d = {
+            "kind": np.array(FORMAT_KIND),
+            "format_version": np.array(FORMAT_VERSION),
+            "name": np.array(self.name),
+            "v_template": self.v_template,
+            "shapedirs": self.shapedirs,
+            "J_regressor": self.J_regressor,
+            "weights": self.weights,
+            "parents": self.parents,
+            "faces": self.faces,
+            "kp_regressor": self.kp_regressor,
+            "joint_names": np.array(self.joint_names),
+            "keypoint_names": np.array(self.keypoint_names),
+        }
+        if self.posedirs is not None:
+            d["posedirs"] = self.posedirs
+        for key in ("licence", "provenance"):
+            if key in self.meta:
+                v = self.meta[key]
+                d[key] = np.array(v if isinstance(v, str) else json.dumps(v))
+        return d
+
+    def __repr__(self) -> str:
+        return (
+            f"BodyModel({self.name!r}, V={self.n_vertices}, B={self.n_betas}, "
+            f"posedirs={'yes' if self.posedirs is not None else 'no'})"
+        )
+
+
+def _dense(a, dtype) -> np.ndarray:
+    if hasattr(a, "toarray"):  # scipy.sparse
+        a = a.toarray()
+    return np.ascontiguousarray(a, dtype=dtype)
+
+
+def save_body_model(model: BodyModel, path, dtype=np.float32, compress: bool = True) -> Path:
+    """Write ``model`` in the mocapd body-model npz format (floats as ``dtype``)."""
+    path = Path(path)
+    arrs = {}
+    for k, v in model.to_arrays().items():
+        if v.dtype.kind == "f":
+            v = v.astype(dtype)
+        elif k in ("faces",):
+            v = v.astype(np.int32)
+        elif k == "parents":
+            v = v.astype(np.int32)
+        arrs[k] = v
+    (np.savez_compressed if compress else np.savez)(path, **arrs)
+    return path
+
+
+def _str(d, key, default=""):
+    return str(d[key][()]) if key in d else default
+
+
+def _from_mocapd_npz(d, path: Path) -> BodyModel:
+    meta = {k: _str(d, k) for k in ("licence", "provenance") if k in d}
+    return BodyModel(
+        v_template=d["v_template"],
+        shapedirs=d["shapedirs"],
+        J_regressor=d["J_regressor"],
+        weights=d["weights"],
+        parents=d["parents"],
+        faces=d["faces"],
+        kp_regressor=d["kp_regressor"],
+        posedirs=d["posedirs"] if "posedirs" in d else None,
+        name=_str(d, "name", path.stem),
+        joint_names=tuple(d["joint_names"]) if "joint_names" in d else SMPL_JOINTS,
+        keypoint_names=tuple(d["keypoint_names"]) if "keypoint_names" in d else HALPE_26,
+        meta=meta,
+    )
+
+
+def load_body_model(name_or_path="open") -> BodyModel:
+    """Load a body model.
+
+    ``"open"``: the shipped open body (``models/open_body.npz``). A path: a
+    mocapd body-model npz, or a user's own SMPL model file (the official
+    ``.npz``, or the ``.pkl`` with chumpy objects, read without chumpy), to
+    which the SMPL keypoint regressor is added (see
+    :mod:`mocapd.fitting.smpl_io`). Raises ModelError if the file is missing
+    or not a body model.
+    """
+    if isinstance(name_or_path, BodyModel):
+        return name_or_path
+    if str(name_or_path) == "open":
+        path = OPEN_BODY_PATH
+        if not path.exists():
+            raise ModelError(
+                f"open body model not found at {path}; build it with tools/build_open_body.py"
+            )
+    else:
+        path = Path(name_or_path).expanduser()
+    if not path.exists():
+        raise ModelError(f"body model file not found: {path}")
+    if path.suffix.lower() == ".pkl":
+        from mocapd.fitting.smpl_io import load_smpl_pkl
+
+        return load_smpl_pkl(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+    except ValueError as e:  # object arrays need pickle: refused
+        raise ModelError(
+            f"{path}: holds pickled objects, which mocapd refuses to load ({e})"
+        ) from e
+    except (OSError, EOFError) as e:
+        raise ModelError(f"{path}: not a readable npz file ({e})") from e
+    if _str(d, "kind") == FORMAT_KIND:
+        return _from_mocapd_npz(d, path)
+    if "kintree_table" in d or "f" in d:
+        from mocapd.fitting.smpl_io import smpl_arrays_to_model
+
+        return smpl_arrays_to_model(d, name=path.stem)
+    raise ModelError(f"{path}: neither a mocapd body model nor an SMPL model file")

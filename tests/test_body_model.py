@@ -1,0 +1,170 @@
+"""BodyModel forward passes on the procedural toy body: LBS, O(joints) keypoints, shapes, i/o."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.errors import ModelError
+from mocapd.fitting import load_body_model
+from mocapd.fitting.body_model import BodyModel, save_body_model
+from mocapd.fitting.rotations import rotvec_to_rotmat
+from mocapd.fitting.toy_body import make_toy_body
+from mocapd.fitting.types import HALPE_INDEX as H
+from mocapd.fitting.types import SMPL_JOINTS
+
+J = {n: i for i, n in enumerate(SMPL_JOINTS)}
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return make_toy_body()
+
+
+@pytest.fixture(scope="module")
+def toy_pd():
+    return make_toy_body(posedirs=True)
+
+
+def _rand(seed, T=4):
+    rng = np.random.default_rng(seed)
+    return rng.normal(scale=0.5, size=(T, 72)), rng.normal(size=10)
+
+
+def _lbs_reference(m: BodyModel, pose72, betas):
+    """Naive per-vertex LBS, written independently of BodyModel (one pose)."""
+    b = np.zeros(m.n_betas)
+    b[: len(betas)] = betas
+    v = m.v_template + m.shapedirs @ b
+    Jr = m.J_regressor @ v
+    R = [rotvec_to_rotmat(pose72[3 * j : 3 * j + 3]) for j in range(24)]
+    if m.posedirs is not None:
+        pf = np.concatenate([(R[j] - np.eye(3)).ravel() for j in range(1, 24)])
+        v = v + m.posedirs @ pf
+    Gs = []
+    for j in range(24):
+        L = np.eye(4)
+        L[:3, :3] = R[j]
+        L[:3, 3] = Jr[j] - (Jr[m.parents[j]] if j else 0)
+        Gs.append(L if j == 0 else Gs[m.parents[j]] @ L)
+    out = np.zeros_like(v)
+    for i in range(len(v)):
+        M = sum(m.weights[i, j] * Gs[j] for j in range(24))
+        out[i] = (M @ np.append(v[i], 1.0))[:3] - sum(
+            m.weights[i, j] * (Gs[j][:3, :3] @ Jr[j]) for j in range(24)
+        )
+    return out
+
+
+@pytest.mark.parametrize("posedirs", [False, True])
+def test_vertices_match_naive_lbs(posedirs, toy, toy_pd):
+    m = toy_pd if posedirs else toy
+    poses, betas = _rand(1, T=1)
+    got = m.vertices(poses[0], betas)[0]
+    ref = _lbs_reference(m, poses[0], betas)
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+
+
+@pytest.mark.parametrize("posedirs", [False, True])
+def test_keypoints_equal_regressor_on_skinned_vertices(posedirs, toy, toy_pd):
+    m = toy_pd if posedirs else toy
+    poses, betas = _rand(2)
+    trans = np.array([[0.1, -0.2, 3.0]] * 4)
+    scale = np.array([1.0, 0.9, 1.1, 1.2])
+    kp = m.keypoints(poses, betas, trans, scale)
+    v = m.vertices(poses, betas, trans, scale)
+    np.testing.assert_allclose(kp, np.einsum("kv,tvc->tkc", m.kp_regressor, v), atol=1e-9)
+    # per-frame betas too
+    bt = np.random.default_rng(3).normal(size=(4, 10))
+    kp = m.keypoints(poses, bt)
+    v = m.vertices(poses, bt)
+    np.testing.assert_allclose(kp, np.einsum("kv,tvc->tkc", m.kp_regressor, v), atol=1e-9)
+
+
+def test_keypoints_are_o_joints(toy):
+    """The keypoint pass touches only (keypoint, joint) pairs, never the vertices."""
+    pr = toy.kp_pairs
+    assert pr.kp_index.size < 26 * 4
+    assert pr.p_template.shape == (pr.kp_index.size, 3)
+    np.testing.assert_allclose(pr.scatter @ pr.c, 1.0, atol=1e-12)  # weights per kp sum to 1
+
+
+def test_joints_and_transforms(toy):
+    poses, betas = _rand(4)
+    Jp = toy.joints(poses, betas, trans=[1.0, 2.0, 3.0], scale=2.0)
+    G = toy.global_transforms(poses, betas, trans=[1.0, 2.0, 3.0], scale=2.0)
+    assert Jp.shape == (4, 24, 3) and G.shape == (4, 24, 4, 4)
+    np.testing.assert_allclose(G[..., :3, 3], Jp)
+    np.testing.assert_allclose(G[..., :3, :3] @ np.swapaxes(G[..., :3, :3], -1, -2),
+                               np.broadcast_to(np.eye(3), (4, 24, 3, 3)), atol=1e-12)  # fmt: skip
+    # zero pose: joints are the rest joints
+    np.testing.assert_allclose(toy.joints(np.zeros(72), betas)[0], toy.rest_joints(betas))
+    # bone lengths are pose invariant
+    Jp1 = toy.joints(poses, betas)
+    for j in range(1, 24):
+        d = np.linalg.norm(Jp1[:, j] - Jp1[:, toy.parents[j]], axis=-1)
+        np.testing.assert_allclose(d, toy.bone_lengths(betas)[j], atol=1e-12)
+
+
+def test_elbow_90_degrees_moves_wrist(toy):
+    rest = toy.rest_joints()
+    pose = np.zeros((24, 3))
+    pose[J["l_elbow"]] = [0.0, -np.pi / 2, 0.0]  # about -y: +x forearm turns to +z (forward)
+    Jp = toy.joints(pose)[0]
+    fore = np.linalg.norm(rest[J["l_wrist"]] - rest[J["l_elbow"]])
+    np.testing.assert_allclose(Jp[J["l_wrist"]] - Jp[J["l_elbow"]],
+                               rotvec_to_rotmat([0, -np.pi / 2, 0]) @ (rest[20] - rest[18]),
+                               atol=1e-12)  # fmt: skip
+    assert Jp[J["l_wrist"], 2] - Jp[J["l_elbow"], 2] > 0.9 * fore
+    np.testing.assert_allclose(Jp[J["l_elbow"]], rest[J["l_elbow"]], atol=1e-12)
+
+
+def test_shoulder_z_rotation_lifts_left_arm(toy):
+    pose = np.zeros((24, 3))
+    pose[J["l_shoulder"]] = [0.0, 0.0, 0.8]
+    Jp = toy.joints(pose)[0]
+    assert Jp[J["l_wrist"], 1] > toy.rest_joints()[J["l_wrist"], 1] + 0.2
+
+
+def test_shapes_and_single_pose(toy):
+    assert toy.keypoints(np.zeros(72)).shape == (1, 26, 3)
+    assert toy.keypoints(np.zeros((24, 3))).shape == (1, 26, 3)
+    assert toy.keypoints(np.zeros((7, 24, 3)), betas=np.zeros(3)).shape == (7, 26, 3)
+    assert toy.vertices(np.zeros((2, 72))).shape == (2, toy.n_vertices, 3)
+    assert toy.rest_keypoints().shape == (26, 3)
+    with pytest.raises(ValueError):
+        toy.keypoints(np.zeros(71))
+    with pytest.raises(ValueError):
+        toy.keypoints(np.zeros(72), betas=np.zeros(11))
+
+
+def test_betas_change_height(toy):
+    assert toy.stature_m(np.array([2.0])) > toy.stature_m() + 0.05
+    assert toy.stature_m(np.array([-2.0])) < toy.stature_m() - 0.05
+    kp0 = toy.rest_keypoints()
+    kp1 = toy.rest_keypoints(np.array([2.0]))
+    assert kp1[H["head"], 1] > kp0[H["head"], 1]
+    assert toy.keypoint_bone_lengths().shape == (25,)
+
+
+def test_save_load_round_trip(tmp_path, toy_pd):
+    path = save_body_model(toy_pd, tmp_path / "toy.npz", dtype=np.float64)
+    m = load_body_model(path)
+    assert m.name == "toy" and m.posedirs is not None
+    poses, betas = _rand(5)
+    np.testing.assert_allclose(m.keypoints(poses, betas), toy_pd.keypoints(poses, betas))
+    with np.load(path, allow_pickle=False) as z:
+        assert str(z["kind"]) == "mocapd-body-model"
+
+
+def test_load_errors(tmp_path):
+    with pytest.raises(ModelError):
+        load_body_model(tmp_path / "missing.npz")
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, foo=np.zeros(3))
+    with pytest.raises(ModelError):
+        load_body_model(bad)
+    obj = tmp_path / "obj.npz"
+    np.savez(obj, kind=np.array([{"a": 1}], dtype=object))
+    with pytest.raises(ModelError, match="pickled"):
+        load_body_model(obj)
