@@ -100,3 +100,79 @@ class CameraModel:
 
     def with_pose(self, R: np.ndarray, t: np.ndarray) -> CameraModel:
         return CameraModel(self.name, self.K, self.dist, self.size_wh, R, t)
+
+    # -- additions by the calibration area ----------------------------------
+    @classmethod
+    def from_rvec(cls, name: str, K, dist, size_wh, rvec, tvec) -> CameraModel:
+        """Construct from an OpenCV Rodrigues vector and translation (world → camera)."""
+        R = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
+        return cls(name, K, dist, size_wh, R, np.ravel(tvec))
+
+    @property
+    def rvec(self) -> np.ndarray:
+        """(3,) Rodrigues vector of R (world → camera)."""
+        return cv2.Rodrigues(np.asarray(self.R))[0].ravel()
+
+    def look_at(self, eye_world: np.ndarray, target_world: np.ndarray,
+                up_world: np.ndarray = (0.0, 1.0, 0.0)) -> CameraModel:
+        """This camera placed at ``eye`` looking at ``target`` (image y follows -up)."""
+        eye = np.asarray(eye_world, dtype=np.float64)
+        z = np.asarray(target_world, dtype=np.float64) - eye
+        z /= np.linalg.norm(z)
+        x = np.cross(z, np.asarray(up_world, dtype=np.float64))
+        if np.linalg.norm(x) < 1e-9:
+            raise ValueError("look_at: view direction is parallel to up")
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        R = np.stack([x, y, z])
+        return self.with_pose(R, -R @ eye)
+
+    def with_intrinsics(self, K=None, dist=None, size_wh=None) -> CameraModel:
+        return CameraModel(self.name, self.K if K is None else K, self.dist if dist is None else dist,
+                           self.size_wh if size_wh is None else size_wh, self.R, self.t)
+
+    def scaled(self, sx: float, sy: float | None = None) -> CameraModel:
+        """The same camera at another resolution: pixels scaled by (sx, sy) (pixel-centre convention)."""
+        sy = sx if sy is None else sy
+        S = np.array([[sx, 0, 0.5 * (sx - 1)], [0, sy, 0.5 * (sy - 1)], [0, 0, 1.0]])
+        w, h = self.size_wh
+        return self.with_intrinsics(K=S @ self.K, size_wh=(round(w * sx), round(h * sy)))
+
+    def cropped(self, x0: float, y0: float, size_wh: tuple[int, int]) -> CameraModel:
+        """The camera seen through a crop window whose top-left pixel is (x0, y0)."""
+        K = self.K.copy()
+        K[0, 2] -= x0
+        K[1, 2] -= y0
+        return self.with_intrinsics(K=K, size_wh=size_wh)
+
+    def for_image_size(self, size_wh: tuple[int, int], rtol: float = 0.02) -> CameraModel:
+        """Adapt the calibration to frames of ``size_wh``.
+
+        Same size: unchanged. Same aspect ratio (within 0.5 %): a resolution change,
+        K scaled. Otherwise a crop or pad anchored at the top-left corner (K unchanged),
+        allowed when each side differs by at most ``rtol`` — the Pose2Sim demo's
+        videos are 1080 px wide where the 1088 px sensor was calibrated, and
+        triangulation on them fits best with the right-hand columns cut.
+        Raises ValueError for anything else.
+        """
+        w0, h0 = self.size_wh
+        w, h = int(size_wh[0]), int(size_wh[1])
+        if (w, h) == (w0, h0):
+            return self
+        sx, sy = w / w0, h / h0
+        if abs(sx / sy - 1) < 0.005:
+            return self.scaled(sx, sy)
+        if abs(sx - 1) <= rtol and abs(sy - 1) <= rtol:
+            return self.with_intrinsics(size_wh=(w, h))
+        raise ValueError(f"camera {self.name!r}: calibrated at {w0}x{h0}, frames are {w}x{h}: "
+                         "neither a resolution change nor a small crop")
+
+    def transform_world(self, R_new_old: np.ndarray, t_new_old: np.ndarray = (0.0, 0.0, 0.0),
+                        scale: float = 1.0) -> CameraModel:
+        """Re-express the pose in a new world frame ``x_new = scale * R_new_old @ x_old + t_new_old``
+        (projections of corresponding points are unchanged)."""
+        Rn = np.asarray(R_new_old, dtype=np.float64)
+        tn = np.asarray(t_new_old, dtype=np.float64)
+        # camera-frame lengths scale with the world: s x_cam = R Rn^T (x_new - tn) + s t
+        R = self.R @ Rn.T
+        return self.with_pose(R, scale * self.t - R @ tn)

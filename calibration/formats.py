@@ -60,7 +60,7 @@ def read_calibration(path: str | Path) -> tuple[dict[str, CameraModel], dict]:
         raise ConfigError(f"calibration file not found: {p}")
     name = p.name.lower()
     if name.endswith(".qca.txt") or name.endswith(".qca"):
-        return import_qca(p), {"source": "qualisys", "file": p.name}
+        return import_qca(p), {"source": "qualisys", "file": p.name, "world_up": "z"}
     return read_toml(p)
 
 
@@ -205,6 +205,15 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
     if not cams:
         raise ConfigError(f"{p}: no <camera> in Qualisys calibration")
     return cams
+
+
+# Rotation taking a z-up world (Qualisys, Pose2Sim) to mocapd's y-up world: (x, y, z) -> (x, z, -y).
+Z_UP_TO_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+def to_y_up(cams: Mapping[str, CameraModel]) -> dict[str, CameraModel]:
+    """Cameras of a z-up world re-expressed in a y-up world (``x_new = Z_UP_TO_Y_UP @ x_old``)."""
+    return {k: c.transform_world(Z_UP_TO_Y_UP) for k, c in cams.items()}
 
 
 # ------------------------------------------------------------------- helpers
