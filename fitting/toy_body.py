@@ -90,7 +90,7 @@ def make_toy_body(posedirs: bool = False, n_betas: int = 10, seed: int = 0) -> B
     c = J[15] + np.array([0.0, 0.06, 0.0])
     g = rng.normal(size=(40, 3))
     head = c + 0.1 * g / np.linalg.norm(g, axis=1, keepdims=True)
-    head_ids = add(head, wrow(j15=1.0))
+    add(head, wrow(j15=1.0))
     special = {
         "nose": c + [0.0, -0.01, 0.11],
         "l_eye": c + [0.035, 0.02, 0.09],

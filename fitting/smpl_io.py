@@ -1,0 +1,257 @@
+"""Loading a user's own SMPL model file (never shipped: its licence forbids it).
+
+Two layouts are read:
+
+- the official ``.npz`` (``np.load(..., allow_pickle=False)``: a file that
+  needs pickle is refused);
+- the official ``.pkl`` (Python 2 pickle with chumpy objects and a scipy
+  sparse ``J_regressor``), read WITHOUT chumpy or unpickling arbitrary code:
+  a restricted unpickler resolves only numpy's array/dtype/scalar
+  reconstruction, ``copyreg._reconstructor``, ``_codecs.encode``,
+  ``object`` and the set/frozenset/slice/complex builtins; chumpy classes and scipy.sparse matrices become inert stubs that
+  only collect their pickled state, converted afterwards into plain arrays.
+  Anything else in the file is an error (:class:`~mocapd.daemon.errors.ModelError`).
+
+SMPL keys: ``v_template (6890,3)``, ``shapedirs (6890,3,B)``, ``posedirs
+(6890,3,207)``, ``J_regressor (24,6890)``, ``weights (6890,24)``,
+``kintree_table (2,24)`` (root parent 4294967295), ``f (13776,3)``.
+
+The 26 Halpe keypoints are added from SMPL vertex ids that are well known from
+the smplx package's ``vertex_ids`` table (nose, eyes, ears, toes, heels) and
+the head-top vertex used by several SMPL-based pose datasets; the others are
+SMPL joints (their J_regressor rows applied to the skinned vertices).
+"""
+
+from __future__ import annotations
+
+import io
+import pickle
+from pathlib import Path
+
+import numpy as np
+
+from mocapd.daemon.errors import ModelError
+from mocapd.fitting.body_model import BodyModel
+from mocapd.fitting.types import HALPE_INDEX, N_BETAS, N_JOINTS, N_KP
+
+__all__ = [
+    "SMPL_KEYPOINT_JOINTS",
+    "SMPL_KEYPOINT_VERTICES",
+    "load_smpl_pkl",
+    "read_smpl_pkl",
+    "smpl_arrays_to_model",
+    "smpl_kp_regressor",
+]
+
+SMPL_N_VERTICES = 6890
+# Halpe keypoint -> SMPL vertex id (6890-vertex topology).
+SMPL_KEYPOINT_VERTICES = {
+    "nose": 332, "l_eye": 2800, "r_eye": 6260, "l_ear": 583, "r_ear": 4071, "head": 411,
+    "l_big_toe": 3216, "l_small_toe": 3226, "l_heel": 3387,
+    "r_big_toe": 6617, "r_small_toe": 6624, "r_heel": 6787,
+}  # fmt: skip
+# Halpe keypoint -> SMPL joint index (keypoint = that joint's regressor row).
+SMPL_KEYPOINT_JOINTS = {
+    "l_shoulder": 16, "r_shoulder": 17, "l_elbow": 18, "r_elbow": 19, "l_wrist": 20,
+    "r_wrist": 21, "l_hip": 1, "r_hip": 2, "l_knee": 4, "r_knee": 5, "l_ankle": 7,
+    "r_ankle": 8, "neck": 12, "hip": 0,
+}  # fmt: skip
+assert len(SMPL_KEYPOINT_VERTICES) + len(SMPL_KEYPOINT_JOINTS) == N_KP
+
+
+def smpl_kp_regressor(J_regressor: np.ndarray, n_vertices: int = SMPL_N_VERTICES) -> np.ndarray:
+    """(26, V) keypoint regressor for SMPL's topology from its (24, V) J_regressor."""
+    if n_vertices != SMPL_N_VERTICES:
+        raise ModelError(
+            f"SMPL keypoint vertex ids need the {SMPL_N_VERTICES}-vertex SMPL mesh; "
+            f"this file has {n_vertices} vertices"
+        )
+    K = np.zeros((N_KP, n_vertices))
+    for name, v in SMPL_KEYPOINT_VERTICES.items():
+        K[HALPE_INDEX[name], v] = 1.0
+    for name, j in SMPL_KEYPOINT_JOINTS.items():
+        K[HALPE_INDEX[name]] = J_regressor[j]
+    return K
+
+
+# ----------------------------------------------------------------- unpickling
+class _Stub:
+    """Inert stand-in for a class of the pickle: keeps the pickled state only."""
+
+    _module = ""
+    _qualname = ""
+
+    def __new__(cls, *args, **kwargs):
+        obj = object.__new__(cls)
+        obj._state = {}
+        obj._args = args
+        return obj
+
+    def __init__(self, *args, **kwargs) -> None:  # REDUCE with args: keep them only
+        pass
+
+    def __setstate__(self, state) -> None:
+        if isinstance(state, tuple) and len(state) == 2:  # (dict, slots)
+            d = dict(state[0] or {})
+            d.update(state[1] or {})
+            state = d
+        # copyreg._reconstructor makes the object with object.__new__: no _state yet
+        own = self.__dict__.setdefault("_state", {})
+        if isinstance(state, dict):
+            own.update(state)
+        else:
+            own["__state__"] = state
+
+    def __repr__(self) -> str:
+        return f"<stub {self._module}.{self._qualname}>"
+
+
+def _stub_class(module: str, name: str, base: type) -> type:
+    return type(name, (base,), {"_module": module, "_qualname": name})
+
+
+class _ChumpyStub(_Stub):
+    pass
+
+
+class _SparseStub(_Stub):
+    pass
+
+
+def _safe_globals() -> dict:
+    import _codecs
+    import copyreg
+
+    try:
+        from numpy._core import multiarray as ma
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray as ma  # type: ignore[no-redef]
+    ok = {
+        ("numpy", "ndarray"): np.ndarray,
+        ("numpy", "dtype"): np.dtype,
+        ("copy_reg", "_reconstructor"): copyreg._reconstructor,
+        ("copyreg", "_reconstructor"): copyreg._reconstructor,
+        ("__builtin__", "object"): object,
+        ("builtins", "object"): object,
+        ("_codecs", "encode"): _codecs.encode,
+    }
+    for mod in ("__builtin__", "builtins"):  # plain containers (chumpy keeps sets)
+        for t in (set, frozenset, slice, complex):
+            ok[(mod, t.__name__)] = t
+    for mod in ("numpy.core.multiarray", "numpy._core.multiarray"):
+        ok[(mod, "_reconstruct")] = ma._reconstruct
+        ok[(mod, "scalar")] = ma.scalar
+    return ok
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    def __init__(self, f) -> None:
+        super().__init__(f, encoding="latin1")
+        self._ok = _safe_globals()
+        self._stubs: dict[tuple[str, str], type] = {}
+
+    def find_class(self, module: str, name: str):
+        key = (module, name)
+        if key in self._ok:
+            return self._ok[key]
+        if module == "chumpy" or module.startswith("chumpy."):
+            base = _ChumpyStub
+        elif module.startswith("scipy.sparse") and name in (
+            "csc_matrix", "csr_matrix", "coo_matrix", "csc_array", "csr_array", "coo_array"
+        ):  # fmt: skip
+            base = _SparseStub
+        else:
+            raise pickle.UnpicklingError(f"refusing to load {module}.{name} from a model file")
+        if key not in self._stubs:
+            self._stubs[key] = _stub_class(module, name, base)
+        return self._stubs[key]
+
+
+def _to_plain(obj):
+    """Turn stubs into arrays (chumpy: its ``x``; sparse: a dense array)."""
+    if isinstance(obj, _ChumpyStub):
+        st = getattr(obj, "_state", {})
+        for key in ("x", "a", "r"):
+            if key in st:
+                return _to_plain(st[key])
+        raise ModelError(f"cannot read chumpy object {obj!r}: no array value in its state")
+    if isinstance(obj, _SparseStub):
+        st = getattr(obj, "_state", {})
+        shape = st.get("_shape", st.get("shape"))
+        fmt = obj._qualname[:3]
+        try:
+            import scipy.sparse as sp
+
+            if fmt == "coo":
+                row = st.get("row", st.get("coords", (None, None))[0])
+                col = st.get("col", st.get("coords", (None, None))[1])
+                return sp.coo_matrix((st["data"], (row, col)), shape=shape).toarray()
+            cls = sp.csc_matrix if fmt == "csc" else sp.csr_matrix
+            return cls((st["data"], st["indices"], st["indptr"]), shape=shape).toarray()
+        except (KeyError, TypeError, ValueError) as e:
+            raise ModelError(f"cannot read sparse matrix {obj!r}: {e}") from e
+    if isinstance(obj, dict):
+        return {k: _to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(_to_plain(v) for v in obj)
+    return obj
+
+
+def read_smpl_pkl(path) -> dict:
+    """Read an SMPL ``.pkl`` into a dict of plain numpy arrays (no chumpy, no code run)."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+        raw = _RestrictedUnpickler(io.BytesIO(data)).load()
+    except (pickle.UnpicklingError, EOFError, AttributeError, ValueError, TypeError) as e:
+        raise ModelError(f"{path}: not a readable SMPL pickle ({e})") from e
+    if not isinstance(raw, dict):
+        raise ModelError(f"{path}: expected a dict of SMPL arrays, got {type(raw).__name__}")
+    return _to_plain(raw)
+
+
+def load_smpl_pkl(path) -> BodyModel:
+    """Load an official SMPL ``.pkl`` as a :class:`BodyModel` with the Halpe-26 regressor."""
+    path = Path(path)
+    return smpl_arrays_to_model(read_smpl_pkl(path), name=path.stem)
+
+
+def smpl_arrays_to_model(d: dict, name: str = "smpl") -> BodyModel:
+    """Build a BodyModel from SMPL-layout arrays (npz or unpickled pkl)."""
+    missing = [k for k in ("v_template", "shapedirs", "J_regressor", "weights") if k not in d]
+    if "kintree_table" not in d:
+        missing.append("kintree_table")
+    if "f" not in d and "faces" not in d:
+        missing.append("f")
+    if missing:
+        raise ModelError(f"SMPL model {name!r}: missing keys {missing}")
+    v = np.asarray(d["v_template"], dtype=np.float64)
+    J_reg = d["J_regressor"]
+    J_reg = np.asarray(J_reg.toarray() if hasattr(J_reg, "toarray") else J_reg, dtype=np.float64)
+    kintree = np.asarray(d["kintree_table"]).astype(np.int64)
+    if J_reg.shape[0] != N_JOINTS or kintree.shape[-1] != N_JOINTS:
+        raise ModelError(
+            f"SMPL model {name!r}: {J_reg.shape[0]} joints; only the 24-joint SMPL body is "
+            "supported (not SMPL-H/SMPL-X)"
+        )
+    parents = kintree[0].copy()
+    parents[(parents < 0) | (parents >= 2**31)] = -1  # root stored as 4294967295
+    sd = np.asarray(d["shapedirs"], dtype=np.float64)[..., :N_BETAS]
+    pd = d.get("posedirs")
+    faces = np.asarray(d.get("f", d.get("faces")), dtype=np.int64)
+    meta = {}
+    if "gender" in d:
+        g = d["gender"]
+        meta["provenance"] = f"user SMPL file, gender={g.item() if hasattr(g, 'item') else g}"
+    return BodyModel(
+        v_template=v,
+        shapedirs=sd,
+        J_regressor=J_reg,
+        weights=np.asarray(d["weights"], dtype=np.float64),
+        parents=parents,
+        faces=faces,
+        kp_regressor=smpl_kp_regressor(J_reg, v.shape[0]),
+        posedirs=None if pd is None else np.asarray(pd, dtype=np.float64),
+        name=name,
+        meta=meta,
+    )

@@ -1,0 +1,149 @@
+"""Loading user SMPL files (npz and chumpy pkl, without chumpy) written by the test in SMPL's layout."""
+
+from __future__ import annotations
+
+import os
+import pickle
+import sys
+import types
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from mocapd.daemon.errors import ModelError
+from mocapd.fitting import load_body_model
+from mocapd.fitting.body_model import BodyModel
+from mocapd.fitting.smpl_io import SMPL_KEYPOINT_VERTICES, read_smpl_pkl
+from mocapd.fitting.toy_body import make_toy_body
+from mocapd.fitting.types import HALPE_INDEX, SMPL_PARENTS
+
+V = 6890
+
+
+@pytest.fixture(scope="module")
+def smpl_arrays():
+    """SMPL-sized arrays: the toy body's vertices tiled to 6890 with jitter."""
+    toy = make_toy_body()
+    rng = np.random.default_rng(0)
+    idx = np.arange(V) % toy.n_vertices
+    v = toy.v_template[idx] + rng.normal(scale=1e-3, size=(V, 3))
+    Jreg = np.zeros((24, V))
+    Jreg[:, : toy.n_vertices] = toy.J_regressor
+    kintree = np.stack([SMPL_PARENTS, np.arange(24)]).astype(np.int64)
+    kintree[0, 0] = 4294967295
+    return {
+        "v_template": v,
+        "shapedirs": toy.shapedirs[idx],
+        "posedirs": 1e-3 * rng.normal(size=(V, 3, 207)),
+        "J_regressor": Jreg,
+        "weights": toy.weights[idx],
+        "kintree_table": kintree,
+        "f": (toy.faces % V).astype(np.uint32),
+    }
+
+
+def _fake_chumpy():
+    """A module named chumpy.ch with a Ch class, standing in for chumpy while pickling."""
+    pkg = types.ModuleType("chumpy")
+    mod = types.ModuleType("chumpy.ch")
+
+    class Ch:
+        def __init__(self, x):
+            self.x = np.asarray(x)
+            self._dirty_vars = set()
+            self.label = None
+
+    Ch.__module__ = "chumpy.ch"
+    Ch.__qualname__ = "Ch"
+    mod.Ch = Ch
+    pkg.ch = mod
+    return pkg, mod
+
+
+def _write_pkl(path, arrays):
+    pkg, mod = _fake_chumpy()
+    saved = {k: sys.modules.get(k) for k in ("chumpy", "chumpy.ch")}
+    sys.modules["chumpy"], sys.modules["chumpy.ch"] = pkg, mod
+    try:
+        d = dict(arrays)
+        for k in ("v_template", "shapedirs", "weights"):
+            d[k] = mod.Ch(d[k])
+        d["J"] = mod.Ch(arrays["J_regressor"] @ arrays["v_template"])
+        d["J_regressor"] = sp.csc_matrix(arrays["J_regressor"])
+        d["bs_style"] = "lbs"
+        d["bs_type"] = "lrotmin"
+        with open(path, "wb") as f:
+            pickle.dump(d, f, protocol=2)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                sys.modules.pop(k, None)
+            else:
+                sys.modules[k] = v
+
+
+def test_load_smpl_npz(tmp_path, smpl_arrays):
+    path = tmp_path / "SMPL_NEUTRAL.npz"
+    np.savez(path, **smpl_arrays)
+    m = load_body_model(path)
+    assert isinstance(m, BodyModel) and m.name == "SMPL_NEUTRAL"
+    assert m.parents[0] == -1 and list(m.parents[1:]) == list(SMPL_PARENTS[1:])
+    assert m.posedirs is not None and m.n_betas == 10
+    for name, vid in SMPL_KEYPOINT_VERTICES.items():
+        assert m.kp_regressor[HALPE_INDEX[name], vid] == 1.0
+    np.testing.assert_allclose(
+        m.kp_regressor[HALPE_INDEX["l_wrist"]], smpl_arrays["J_regressor"][20]
+    )
+    poses = np.random.default_rng(1).normal(scale=0.3, size=(2, 72))
+    kp = m.keypoints(poses, np.ones(10))
+    v = m.vertices(poses, np.ones(10))
+    np.testing.assert_allclose(kp, np.einsum("kv,tvc->tkc", m.kp_regressor, v), atol=1e-9)
+
+
+def test_load_smpl_pkl_without_chumpy(tmp_path, smpl_arrays):
+    path = tmp_path / "basicModel_neutral_lbs_10_207_0_v1.0.0.pkl"
+    _write_pkl(path, smpl_arrays)
+    assert "chumpy" not in sys.modules
+    raw = read_smpl_pkl(path)
+    assert isinstance(raw["shapedirs"], np.ndarray) and raw["shapedirs"].shape == (V, 3, 10)
+    assert isinstance(raw["J_regressor"], np.ndarray) and raw["J_regressor"].shape == (24, V)
+    assert raw["bs_style"] == "lbs"
+    m = load_body_model(path)
+    assert "chumpy" not in sys.modules
+    ref = load_body_model_from_arrays(tmp_path, smpl_arrays)
+    poses = np.random.default_rng(2).normal(scale=0.3, size=(3, 72))
+    np.testing.assert_allclose(m.vertices(poses), ref.vertices(poses), atol=1e-12)
+    np.testing.assert_allclose(m.keypoints(poses), ref.keypoints(poses), atol=1e-12)
+    assert m.parents[0] == -1
+
+
+def load_body_model_from_arrays(tmp_path, arrays):
+    p = tmp_path / "ref.npz"
+    np.savez(p, **arrays)
+    return load_body_model(p)
+
+
+def test_pkl_with_foreign_classes_is_refused(tmp_path):
+    path = tmp_path / "evil.pkl"
+    with open(path, "wb") as f:
+        pickle.dump({"v_template": os.getcwd}, f, protocol=2)
+    with pytest.raises(ModelError, match="refusing"):
+        load_body_model(path)
+
+
+def test_smpl_with_other_topology_is_refused(tmp_path, smpl_arrays):
+    small = dict(smpl_arrays)
+    for k in ("v_template", "shapedirs", "posedirs", "weights"):
+        small[k] = small[k][:1000]
+    small["J_regressor"] = small["J_regressor"][:, :1000]
+    small["f"] = np.zeros((1, 3), np.uint32)
+    path = tmp_path / "small.npz"
+    np.savez(path, **small)
+    with pytest.raises(ModelError, match="6890"):
+        load_body_model(path)
+    bad = dict(smpl_arrays)
+    bad["J_regressor"] = np.zeros((52, V))
+    np.savez(path, **bad)
+    with pytest.raises(ModelError, match="24-joint"):
+        load_body_model(path)
