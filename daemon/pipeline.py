@@ -1,0 +1,950 @@
+"""The realtime pipeline: stage threads linked by latest-value mailboxes.
+
+::
+
+    source[cam] ─Mailbox─▶ perception[cam] ─KeyedMailbox─▶ fusion ─Mailbox─▶ fit ─▶ SinkFanout
+      (one per camera)       (one per camera)      (group views, triangulate    (fit, filter,
+                                                    or lift best view,           tracking state,
+                                                    keypoint filter)             publish)
+
+Every value keeps its capture timestamp and a :class:`Trace` that collects
+the time each stage spent on it; end-to-end latency (capture → handed to the
+sinks) is measured for every pose. A slow stage drops stale values (counted
+per mailbox). With ``lossless=True`` (``mocapd replay --fast``) mailboxes
+apply backpressure instead: every frame is processed, in order, and nothing
+depends on the wall clock, so two runs give identical poses.
+
+Listeners (the preview, tests) are called on a dispatcher thread from
+latest-value slots, never on the capture path: a slow listener only misses
+values. ``on_result`` (replay) is called synchronously on the fit thread
+with one :class:`FrameResult` per frame set.
+
+The components (camera sources, detector, lifting, triangulation, fitter,
+sinks, recorder, grouper) come from :class:`Components`, so tests can swap
+any of them for fakes; :func:`default_components` wires the real ones.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mocapd.daemon.config import CameraConfig, Config
+from mocapd.daemon.errors import DeviceError, MocapError
+from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
+from mocapd.daemon.metrics import PipelineMetrics
+from mocapd.fitting.filters import OneEuroFilter, TrackingState
+from mocapd.fitting.types import N_KP, BodyPose, Keypoints2p5D, Keypoints3D
+
+log = logging.getLogger(__name__)
+
+_POLL_S = 0.2  # how often idle stage threads look at their stop flags
+
+
+# ------------------------------------------------------------------ components
+@dataclass
+class Components:
+    """Factories of every part the pipeline joins (swap any for a fake)."""
+
+    open_camera: Callable[..., Any]  # (CameraConfig, CameraModel | None) -> CameraSource
+    make_detector: Callable[..., Any]  # (ModelConfig) -> obj with .process(Frame) -> Keypoints2p5D | None, .reset()
+    lift: Callable[..., Keypoints3D]  # (Keypoints2p5D, CameraModel, depth_m=None) -> Keypoints3D (camera frame)
+    triangulate: Callable[..., tuple]  # (cams, uv (C,N,2), conf (C,N), min_views=2) -> (xyz, conf, used)
+    make_fitter: Callable[..., Any]  # (FittingConfig) -> obj with .fit(Keypoints3D, cameras) -> BodyPose, .reset(), .body
+    build_sinks: Callable[..., list]  # (list[OutputConfig], config_dir) -> list[Sink]
+    make_fanout: Callable[..., Any]  # (list[Sink]) -> SinkFanout
+    make_grouper: Callable[..., Any] | None = None  # (names, tolerance_ms, max_wait_ms) -> FrameGrouper
+    make_recorder: Callable[..., Any] | None = None  # (path, RecordingConfig) -> McapRecorder
+    load_calibration: Callable[..., dict] | None = None  # (path) -> {name: CameraModel}
+
+
+def _missing(what: str, module: str, e: Exception):
+    def fail(*a, **k):
+        raise MocapError(f"{what} is not available yet ({module}: {e})")
+
+    return fail
+
+
+def default_components() -> Components:
+    """The real components, imported lazily; a part that has not landed
+    raises a clear MocapError when the pipeline first needs it."""
+
+    def imp(module: str, name: str, what: str):
+        import importlib
+
+        try:
+            return getattr(importlib.import_module(module), name)
+        except (ImportError, AttributeError) as e:
+            return _missing(what, module, e)
+
+    open_camera = imp("mocapd.drivers.cameras", "open_camera", "camera drivers")
+    detector_cls = imp("mocapd.fitting.perception", "PersonKeypointDetector", "perception")
+    lift = imp("mocapd.fitting.lifting", "lift", "lifting")
+    triangulate = imp("mocapd.calibration.triangulate", "triangulate", "triangulation")
+    fitter_cls = imp("mocapd.fitting.streaming", "StreamingFitter", "fitting")
+    load_body = imp("mocapd.fitting.body_model", "load_body_model", "body model")
+    build_sinks = imp("mocapd.daemon.sinks", "build_sinks", "sinks")
+    fanout_cls = imp("mocapd.daemon.sinks", "SinkFanout", "sink fan-out")
+    grouper = imp("mocapd.drivers.cameras.grouping", "FrameGrouper", "frame grouping")
+    recorder = imp("mocapd.drivers.recording", "McapRecorder", "recording")
+    load_calib = imp("mocapd.calibration.formats", "load_calibration", "calibration files")
+
+    def make_fitter(fcfg):
+        return fitter_cls(load_body(fcfg.body), fcfg)
+
+    return Components(
+        open_camera=open_camera,
+        make_detector=detector_cls,
+        lift=lift,
+        triangulate=triangulate,
+        make_fitter=make_fitter,
+        build_sinks=build_sinks,
+        make_fanout=fanout_cls,
+        make_grouper=grouper,
+        make_recorder=recorder,
+        load_calibration=load_calib,
+    )
+
+
+# ------------------------------------------------------------------ values
+@dataclass(slots=True)
+class Trace:
+    """Bookkeeping that travels with one frame (set) through the stages.
+
+    capture_ns: capture timestamp (earliest view of a set).
+    read_ns: ``time.monotonic_ns()`` when the source thread received it.
+    live_clock: capture_ns is on this process's monotonic clock (live
+        cameras); replayed files carry their own time, so latency is then
+        measured from ``read_ns``.
+    stages_ms: time each stage spent on it (not counting mailbox waits).
+    """
+
+    capture_ns: int
+    read_ns: int
+    live_clock: bool
+    stages_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def start_ns(self) -> int:
+        return self.capture_ns if self.live_clock else self.read_ns
+
+
+@dataclass(slots=True)
+class _View:
+    frame: Any
+    kp: Keypoints2p5D | None
+    trace: Trace
+
+
+_EOS = object()  # end of one camera's views (fusion inbox)
+
+
+@dataclass(slots=True)
+class _FitIn:
+    timestamp_ns: int
+    kp3d: Keypoints3D | None
+    views: dict[str, Any]  # camera -> Keypoints2p5D | None
+    trace: Trace
+    seq: int
+
+
+@dataclass(frozen=True, slots=True)
+class FrameResult:
+    """What the pipeline made of one frame set (for replay and tests).
+
+    pose: the pose handed to the sinks for this set, or None (nothing published).
+    keypoints: camera -> Keypoints2p5D | None for every configured camera.
+    kp3d: the fused/lifted 3D keypoints (None without a person).
+    tracking: tracking state (None before the first good pose).
+    """
+
+    seq: int
+    timestamp_ns: int
+    keypoints: dict
+    kp3d: Keypoints3D | None
+    pose: BodyPose | None
+    tracking: str | None
+    stages_ms: dict
+    e2e_ms: float | None
+
+
+def sanitize_keypoints(kp: Keypoints2p5D | None, min_conf: float = 0.0) -> Keypoints2p5D | None:
+    """Zero the confidence of any keypoint with a non-finite value (or below
+    ``min_conf``), and replace the non-finite numbers by 0, so NaN never
+    travels on. Returns None when no keypoint is left."""
+    if kp is None:
+        return None
+    finite = np.isfinite(kp.uv_px).all(axis=1) & np.isfinite(kp.conf) & np.isfinite(kp.rel_depth)
+    if kp.world_m is not None:
+        finite &= np.isfinite(kp.world_m).all(axis=1)
+    conf = np.where(finite, np.nan_to_num(kp.conf), 0.0)
+    conf = np.where(conf >= min_conf, conf, 0.0)
+    if not (conf > 0).any():
+        return None
+    if finite.all() and np.array_equal(conf, kp.conf):
+        return kp
+    world = None if kp.world_m is None else np.where(finite[:, None], np.nan_to_num(kp.world_m), 0.0)
+    return dataclasses.replace(
+        kp,
+        uv_px=np.where(finite[:, None], np.nan_to_num(kp.uv_px), 0.0),
+        rel_depth=np.where(finite, np.nan_to_num(kp.rel_depth), 0.0),
+        conf=conf,
+        world_m=world,
+    )
+
+
+def _n_good(conf: np.ndarray, thr: float) -> int:
+    return int((np.asarray(conf) > thr).sum())
+
+
+# ------------------------------------------------------------------ recorder thread
+class _RecorderThread:
+    """Feeds an McapRecorder from a bounded queue on its own thread.
+
+    Live: a full queue drops the new item and counts it (reported in stats);
+    lossless: the producer waits. ``close`` drains within a time limit and
+    closes the file (so it is complete and readable)."""
+
+    def __init__(self, recorder, lossless: bool, maxsize: int = 256):
+        import queue
+
+        self.rec = recorder
+        self.lossless = lossless
+        self.q: queue.Queue = queue.Queue(maxsize=maxsize)
+        self.drops = 0
+        self.errors = 0
+        self.written = 0
+        self._t = threading.Thread(target=self._run, name="recorder", daemon=True)
+        self._t.start()
+
+    def put(self, kind: str, *args) -> None:
+        import queue
+
+        if self.lossless:
+            self.q.put((kind, args))
+            return
+        try:
+            self.q.put_nowait((kind, args))
+        except queue.Full:
+            self.drops += 1
+
+    def _run(self) -> None:
+        while True:
+            kind, args = self.q.get()
+            if kind == "_stop":
+                return
+            try:
+                getattr(self.rec, kind)(*args)
+                self.written += 1
+            except Exception as e:  # a failing recorder must not stop capture
+                self.errors += 1
+                if self.errors <= 3:
+                    log.error("recording: %s failed: %s", kind, e)
+
+    def close(self, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        try:
+            self.q.put(("_stop", ()), timeout=max(timeout, 0.01))
+        except Exception:
+            pass
+        self._t.join(max(end - time.monotonic(), 0.01))
+        ok = not self._t.is_alive()
+        try:
+            self.rec.close()
+        except Exception as e:
+            log.error("recording: close failed: %s", e)
+            ok = False
+        return ok
+
+
+# ------------------------------------------------------------------ dispatcher
+class _Dispatcher:
+    """Calls listeners from latest-value slots on its own thread."""
+
+    def __init__(self):
+        self.frame: list[Callable] = []
+        self.keypoint: list[Callable] = []
+        self.pose: list[Callable] = []
+        self.box: KeyedMailbox = KeyedMailbox("listeners")
+        self.errors = 0
+        self._t: threading.Thread | None = None
+
+    @property
+    def active(self) -> bool:
+        return bool(self.frame or self.keypoint or self.pose)
+
+    def start(self) -> None:
+        self._t = threading.Thread(target=self._run, name="listeners", daemon=True)
+        self._t.start()
+
+    def offer(self, key: str, value) -> None:
+        if self.active:
+            try:
+                self.box.put(key, value)
+            except Closed:
+                pass
+
+    def _run(self) -> None:
+        while True:
+            items = self.box.get_all(_POLL_S)
+            if not items and self.box.drained:
+                break
+            for key, val in items.items():
+                kind = key.split(":", 1)[0]
+                fns = {"frame": self.frame, "kp": self.keypoint, "pose": self.pose}[kind]
+                for fn in list(fns):
+                    try:
+                        fn(*val) if kind == "kp" else fn(val)
+                    except Exception as e:
+                        self.errors += 1
+                        if self.errors <= 5:
+                            log.warning("listener %r failed: %s", fn, e)
+
+    def stop(self, timeout: float = 1.0) -> None:
+        self.box.close()
+        if self._t is not None:
+            self._t.join(timeout)
+
+
+# ------------------------------------------------------------------ camera worker
+class _CameraWorker:
+    """Source thread (read with bounded reconnect back-off) and perception thread of one camera."""
+
+    def __init__(self, pipe: Pipeline, cfg: CameraConfig, model):
+        self.pipe = pipe
+        self.cfg = cfg
+        self.name = cfg.name
+        self.model = model
+        self.src = None
+        self.box: Mailbox = Mailbox(f"perception:{cfg.name}", lossless=pipe.lossless)
+        self.frames = 0
+        self.failures = 0
+        self.reconnects = 0
+        self.up = False
+        self.ended = False
+        self.last_frame_mono = 0.0
+        self.last_ts = -1
+        self.detector = None
+        self._threads: list[threading.Thread] = []
+
+    def start(self) -> None:
+        self.detector = self.pipe.comp.make_detector(self.pipe.cfg.model)
+        for target, nm in ((self._source, "source"), (self._perceive, "perception")):
+            t = threading.Thread(target=target, name=f"{nm}:{self.name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    # -- source ---------------------------------------------------------
+    def _open(self):
+        src = self.pipe.comp.open_camera(self.cfg, self.model)
+        src.open()
+        return src
+
+    def _close_src(self) -> None:
+        if self.src is not None:
+            try:
+                self.src.close()
+            except Exception as e:
+                log.debug("camera %s: close failed: %s", self.name, e)
+            self.src = None
+
+    def _source(self) -> None:
+        p = self.pipe
+        backoff = 0.1
+        opened_once = False
+        try:
+            while not p._stop_intake.is_set():
+                if self.src is None:
+                    try:
+                        self.src = self._open()
+                        if opened_once:
+                            self.reconnects += 1
+                            log.info("camera %s: reconnected", self.name)
+                        opened_once = True
+                        backoff = 0.1
+                    except DeviceError as e:
+                        self.failures += 1
+                        self.up = False
+                        log.warning("camera %s: cannot open (%s); retrying in %.1f s", self.name, e, backoff)
+                        p._stop_intake.wait(backoff)
+                        backoff = min(backoff * 2, self.cfg.reconnect_max_s)
+                        continue
+                try:
+                    f = self.src.read(timeout=self.cfg.read_timeout_s)
+                except (EOFError, StopIteration):
+                    f, self.ended = None, True
+                except DeviceError as e:
+                    self.failures += 1
+                    self.up = False
+                    log.warning("camera %s: read failed (%s); reconnecting", self.name, e)
+                    self._close_src()
+                    continue
+                if f is None:
+                    if self.ended or getattr(self.src, "eof", False):
+                        self.ended = True
+                        log.info("camera %s: end of stream after %d frames", self.name, self.frames)
+                        break
+                    self.failures += 1
+                    self.up = False
+                    continue
+                if f.timestamp_ns <= self.last_ts:  # a driver must never go back in time
+                    log.debug("camera %s: frame out of order dropped", self.name)
+                    continue
+                self.last_ts = f.timestamp_ns
+                now = time.monotonic_ns()
+                self.frames += 1
+                self.up = True
+                self.last_frame_mono = time.monotonic()
+                p._frame_arrived()
+                live = abs(now - f.timestamp_ns) < 5_000_000_000
+                try:
+                    self.box.put((f, Trace(f.timestamp_ns, now, live)))
+                except Closed:
+                    break
+                p._dispatch.offer(f"frame:{self.name}", f)
+                if p._recorder is not None and p.cfg.recording.frames:
+                    p._recorder.put("write_frame", f)
+        finally:
+            self._close_src()
+            self.up = False
+            self.box.close()
+
+    # -- perception -----------------------------------------------------
+    def _perceive(self) -> None:
+        p = self.pipe
+        min_conf = p.cfg.model.min_keypoint_conf
+        while True:
+            item = self.box.get(_POLL_S)
+            if item is None:
+                if self.box.drained:
+                    break
+                continue
+            if p._abort.is_set():
+                continue
+            f, trace = item
+            t0 = time.perf_counter()
+            try:
+                kp = self.detector.process(f)
+            except MocapError as e:
+                log.error("perception %s: %s", self.name, e)
+                kp = None
+            kp = sanitize_keypoints(kp, min_conf)
+            dt = time.perf_counter() - t0
+            trace.stages_ms["perception"] = dt * 1e3
+            p.metrics.stage("perception", dt)
+            if kp is not None:
+                p._dispatch.offer(f"kp:{self.name}", (self.name, kp))
+                if p._recorder is not None:
+                    p._recorder.put("write_keypoints", kp)
+            try:
+                p._fusion_box.put(self.name, _View(f, kp, trace))
+            except Closed:
+                break
+        try:  # tells fusion this camera has no more views (after its last one was taken)
+            p._fusion_box.put(self.name, _EOS)
+        except Closed:
+            pass
+        p._perception_done(self.name)
+
+    def stats(self) -> dict:
+        s = {"frames": self.frames, "failures": self.failures, "reconnects": self.reconnects,
+             "up": self.up, "ended": self.ended, "drops": self.box.drops}
+        src_stats = getattr(self.src, "stats", None)
+        if isinstance(src_stats, dict):
+            s["driver"] = dict(src_stats)
+        return s
+
+    def join(self, timeout: float) -> None:
+        end = time.monotonic() + timeout
+        for t in self._threads:
+            t.join(max(end - time.monotonic(), 0.0))
+
+
+# ------------------------------------------------------------------ pipeline
+class Pipeline:
+    """The stage threads for one config.
+
+    ``start()`` opens sinks and recorder and starts the threads;
+    ``stop(timeout)`` shuts down in order (stop intake, drain the stages
+    within the limit, sinks to their safe state, flush the recording).
+    ``wait_done(timeout)`` waits for file sources to end and the stages to drain.
+    """
+
+    def __init__(self, cfg: Config, components: Components | None = None, *, lossless: bool = False,
+                 on_result: Callable[[FrameResult], None] | None = None,
+                 recording_path: str | Path | None = None):
+        self.cfg = cfg
+        self.comp = components or default_components()
+        self.lossless = lossless
+        self.on_result = on_result
+        self.recording_path = Path(recording_path) if recording_path else None
+        self.metrics = PipelineMetrics(self.stats)
+        self._dispatch = _Dispatcher()
+        self._stop_intake = threading.Event()
+        self._abort = threading.Event()
+        self._first_frame = threading.Event()
+        self._done = threading.Event()
+        self._lock = threading.Lock()
+        self._last_frame_mono = 0.0
+        self._recorder: _RecorderThread | None = None
+        self._fanout = None
+        self._sinks: list = []
+        self._started = False
+        self._stopped = False
+        self.published = 0
+        self.results = 0
+        self._last_pose: BodyPose | None = None
+        self.tracking = TrackingState(cfg.filter.lost_after_s)
+        fc = cfg.filter
+        self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
+        self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
+        self.calibration = self._load_calibration()
+        self.workers = {c.name: _CameraWorker(self, c, self.calibration.get(c.name)) for c in cfg.cameras}
+        self._perc_alive = set(self.workers)
+        self._fusion_box: KeyedMailbox = KeyedMailbox("fusion", lossless=lossless)
+        self._fit_box: Mailbox = Mailbox("fit", lossless=lossless)
+        self._threads: list[threading.Thread] = []
+        self.fitter = None
+        self.estopped = False
+
+    # -- set-up ---------------------------------------------------------
+    def _load_calibration(self) -> dict:
+        path = self.cfg.resolve_path(self.cfg.rig.calibration)
+        if path is None:
+            return {}
+        if self.comp.load_calibration is None:
+            raise MocapError("no calibration loader available")
+        cams = self.comp.load_calibration(path)
+        names = [c.name for c in self.cfg.cameras]
+        missing = [n for n in names if n not in cams]
+        if missing and len(cams) >= len(names):
+            # names differ (e.g. cam01 vs cam_1): match by order, as Pose2Sim does
+            ordered = list(cams.values())
+            log.info("calibration names %s do not match cameras %s: matching by order", list(cams), names)
+            cams = {n: dataclasses.replace(ordered[i], name=n) for i, n in enumerate(names)}
+        elif missing:
+            log.warning("cameras %s have no calibration: they use their FOV and no extrinsics", missing)
+        return {n: cams[n] for n in names if n in cams}
+
+    @property
+    def multiview(self) -> bool:
+        """Two or more calibrated cameras: triangulate and fit in the world frame."""
+        return len(self.calibration) >= 2
+
+    def add_frame_listener(self, fn: Callable) -> None:
+        """``fn(Frame)`` for camera frames (latest per camera; off the capture path)."""
+        self._dispatch.frame.append(fn)
+
+    def add_keypoint_listener(self, fn: Callable) -> None:
+        """``fn(camera, Keypoints2p5D)`` for each camera's keypoints (latest value)."""
+        self._dispatch.keypoint.append(fn)
+
+    def add_pose_listener(self, fn: Callable) -> None:
+        """``fn(BodyPose)`` for every published pose (latest value)."""
+        self._dispatch.pose.append(fn)
+
+    def start(self) -> Pipeline:
+        if self._started:
+            return self
+        self._started = True
+        c = self.cfg
+        self.fitter = self.comp.make_fitter(c.fitting)
+        self._body = getattr(self.fitter, "body", None)
+        self._grouper = None
+        if len(self.workers) > 1 and self.comp.make_grouper is not None:
+            self._grouper = self.comp.make_grouper(list(self.workers), c.rig.sync_tolerance_ms, c.rig.max_set_wait_ms)
+        self._sinks = list(self.comp.build_sinks([o for o in c.outputs if o.enabled],
+                                                 Path(c.source).resolve().parent if c.source else Path.cwd()))
+        self._fanout = self.comp.make_fanout(self._sinks)
+        self._fanout.start()
+        if c.recording.enabled or self.recording_path is not None:
+            self._start_recorder()
+        self._dispatch.start()
+        for w in self.workers.values():
+            w.start()
+        for target, name in ((self._fusion, "fusion"), (self._fit, "fit")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        log.info("pipeline started: %d camera(s) %s, %s, %d sink(s)%s", len(self.workers), list(self.workers),
+                 "multi-view (triangulation)" if self.multiview else "single view (lifting)", len(self._sinks),
+                 ", lossless" if self.lossless else "")
+        return self
+
+    def _start_recorder(self) -> None:
+        if self.comp.make_recorder is None:
+            raise MocapError("recording requested but no recorder is available")
+        path = self.recording_path
+        if path is None:
+            d = self.cfg.resolve_path(self.cfg.recording.dir)
+            d.mkdir(parents=True, exist_ok=True)
+            path = d / time.strftime("mocapd-%Y%m%d-%H%M%S.mcap")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._recorder = _RecorderThread(self.comp.make_recorder(path, self.cfg.recording), self.lossless)
+        self.recording_file = path
+        if self.calibration:
+            self._recorder.put("write_calibration", dict(self.calibration))
+        log.info("recording to %s", path)
+
+    # -- bookkeeping ------------------------------------------------------
+    def _frame_arrived(self) -> None:
+        with self._lock:
+            self._last_frame_mono = time.monotonic()
+        self._first_frame.set()
+
+    def wait_first_frame(self, timeout: float | None = None) -> bool:
+        return self._first_frame.wait(timeout)
+
+    @property
+    def first_frame(self) -> bool:
+        return self._first_frame.is_set()
+
+    def frames_flowing(self, within_s: float) -> bool:
+        """True when some camera delivered a frame in the last ``within_s``."""
+        with self._lock:
+            return self._last_frame_mono > 0 and time.monotonic() - self._last_frame_mono < within_s
+
+    def _perception_done(self, name: str) -> None:
+        with self._lock:
+            self._perc_alive.discard(name)
+            last = not self._perc_alive
+        if last:
+            self._fusion_box.close()
+
+    # -- fusion -------------------------------------------------------------
+    def _fusion(self) -> None:
+        pending: dict[tuple[str, int], _View] = {}
+        latest: dict[str, int] = {}
+        finished: set[str] = set()
+        seq = 0
+        wait_s = _POLL_S if self._grouper is None else max(self.cfg.rig.max_set_wait_ms * 0.5e-3, 0.005)
+        try:
+            while True:
+                items = self._fusion_box.get_all(wait_s)
+                if not items and self._fusion_box.drained:
+                    break
+                if self._abort.is_set():
+                    continue
+                sets: list[dict[str, _View | None]] = []
+                views = {}
+                for cam, v in items.items():
+                    if v is _EOS:
+                        finished.add(cam)
+                    else:
+                        views[cam] = v
+                if self._grouper is None:
+                    sets = [{k: v} for k, v in views.items()]
+                else:
+                    for cam, v in views.items():
+                        pending[(cam, v.frame.seq)] = v
+                        latest[cam] = v.frame.timestamp_ns
+                        self._live_ts = v.trace.live_clock
+                        self._grouper.push(v.frame)
+                    sets = self._poll_sets(pending, latest, finished, final=False)
+                for s in sets:
+                    seq += 1
+                    self._fuse_and_send(s, seq)
+            if self._grouper is not None and not self._abort.is_set():
+                for s in self._poll_sets(pending, latest, finished, final=True):
+                    seq += 1
+                    self._fuse_and_send(s, seq)
+        finally:
+            self._fit_box.close()
+
+    def _poll_sets(self, pending, latest, finished, final: bool) -> list[dict]:
+        if final:
+            now = max(latest.values(), default=0) + 10_000_000_000
+        elif self.lossless:
+            # data time: a set is given up on only once every unfinished camera is past it
+            alive = [latest.get(n, -1) for n in self.workers if n not in finished]
+            now = min(alive) if alive else max(latest.values(), default=0)
+            if now < 0:
+                return []
+        elif getattr(self, "_live_ts", True):
+            now = time.monotonic_ns()
+        else:  # realtime replay of files stamped with their own time
+            now = max(latest.values(), default=0)
+        out = []
+        for fs in self._grouper.poll(now):
+            views: dict[str, _View | None] = {}
+            for cam, f in fs.frames.items():
+                views[cam] = None if f is None else pending.pop((cam, f.seq), None)
+            out.append(views)
+        if pending and out:  # forget views the grouper dropped (well older than the newest set)
+            newest = max((v.frame.timestamp_ns for s in out for v in s.values() if v is not None), default=0)
+            for k in [k for k, v in pending.items() if v.frame.timestamp_ns < newest - 2_000_000_000]:
+                del pending[k]
+        return out
+
+    def _fuse_and_send(self, views: dict[str, _View | None], seq: int) -> None:
+        present = {k: v for k, v in views.items() if v is not None}
+        if not present:
+            return
+        t0 = time.perf_counter()
+        trace = min((v.trace for v in present.values()), key=lambda t: t.start_ns)
+        trace = Trace(trace.capture_ns, trace.read_ns, trace.live_clock,
+                      {"perception": max(v.trace.stages_ms.get("perception", 0.0) for v in present.values())})
+        ts = min(v.frame.timestamp_ns for v in present.values())
+        kps = {k: v.kp for k, v in present.items()}
+        min_kp = self.cfg.filter.min_tracked_keypoints
+        thr = self.cfg.fitting.min_conf
+        good = {k: kp for k, kp in kps.items() if kp is not None and _n_good(kp.conf, thr) >= min_kp}
+        kp3d = None
+        try:
+            calibrated = [k for k in good if k in self.calibration]
+            if self.multiview and len(calibrated) >= 2:
+                kp3d = self._triangulate({k: good[k] for k in calibrated}, ts, seq)
+                if kp3d is not None and _n_good(kp3d.conf, thr) < min_kp:
+                    kp3d = None
+            if kp3d is None and good:
+                kp3d = self._lift_best(good, present, ts, seq)
+        except MocapError as e:
+            log.error("fusion: %s", e)
+            kp3d = None
+        if kp3d is not None and not np.isfinite(kp3d.xyz_m[kp3d.conf > 0]).all():
+            log.warning("fusion: non-finite 3D keypoints dropped")
+            kp3d = None
+        if kp3d is not None and self.cfg.filter.enabled and self.cfg.filter.target == "keypoints":
+            if kp3d.frame != getattr(self, "_kp_filter_frame", None):
+                self._kp_filter.reset()
+                self._kp_filter_frame = kp3d.frame
+            xyz = self._kp_filter(kp3d.xyz_m, kp3d.timestamp_ns, (kp3d.conf > 0)[:, None])
+            xyz = np.where(np.isfinite(xyz), xyz, kp3d.xyz_m)
+            kp3d = dataclasses.replace(kp3d, xyz_m=xyz)
+        dt = time.perf_counter() - t0
+        trace.stages_ms["fusion"] = dt * 1e3
+        self.metrics.stage("fusion", dt)
+        if kp3d is not None and self._recorder is not None:
+            self._recorder.put("write_keypoints3d", kp3d)
+        item = _FitIn(ts, kp3d, {n: kps.get(n) for n in self.workers}, trace, seq)
+        try:
+            self._fit_box.put(item)
+        except Closed:
+            pass
+
+    def _triangulate(self, kps: dict[str, Keypoints2p5D], ts: int, seq: int) -> Keypoints3D | None:
+        names = list(kps)
+        cams = [self.calibration[n] for n in names]
+        uv = np.stack([kps[n].uv_px for n in names])
+        conf = np.stack([kps[n].conf for n in names])
+        xyz, c3, used = self.comp.triangulate(cams, uv, conf, min_views=2)
+        xyz = np.asarray(xyz, dtype=np.float64)
+        c3 = np.asarray(c3, dtype=np.float64)
+        ok = np.isfinite(xyz).all(axis=1) & np.isfinite(c3)
+        c3 = np.where(ok, c3, 0.0)
+        xyz = np.where(ok[:, None], xyz, 0.0)
+        return Keypoints3D(timestamp_ns=ts, xyz_m=xyz, conf=c3, frame="world", cameras=tuple(names),
+                           uv_px=uv, uv_conf=conf, seq=seq)
+
+    def _camera_model(self, name: str, view: _View):
+        cm = self.calibration.get(name)
+        if cm is None:
+            cm = getattr(view.frame, "camera_model", None)
+        if cm is None:
+            from mocapd.calibration.camera import CameraModel
+
+            cfg = self.workers[name].cfg
+            cm = CameraModel.from_fov(name, view.frame.size_wh, cfg.hfov_deg)
+        return cm
+
+    def _lift_best(self, good: dict, present: dict, ts: int, seq: int) -> Keypoints3D:
+        # best single view: most confident keypoints, then the highest total confidence
+        name = max(good, key=lambda k: (_n_good(good[k].conf, self.cfg.fitting.min_conf), float(good[k].conf.sum()), k))
+        cm = self._camera_model(name, present[name])
+        kp3 = self.comp.lift(good[name], cm, depth_m=getattr(present[name].frame, "depth_m", None))
+        if self.multiview and name in self.calibration:
+            # keep the world frame while the other views are missing
+            kp3 = dataclasses.replace(kp3, xyz_m=cm.cam_to_world(kp3.xyz_m), frame="world")
+        if kp3.uv_px is None:
+            kp3 = dataclasses.replace(kp3, cameras=(name,), uv_px=good[name].uv_px[None],
+                                      uv_conf=good[name].conf[None])
+        return dataclasses.replace(kp3, timestamp_ns=ts, seq=seq)
+
+    # -- fitting, filter, tracking, publish ---------------------------------
+    def _fit_cameras(self, kp3d: Keypoints3D) -> dict:
+        if kp3d.frame == "world":
+            return {n: self.calibration[n] for n in kp3d.cameras if n in self.calibration}
+        name = kp3d.frame.split(":", 1)[-1]
+        cm = self.calibration.get(name)
+        if cm is None:
+            return {}
+        return {name: cm.with_pose(np.eye(3), np.zeros(3))}
+
+    def _fit(self) -> None:
+        thr = self.cfg.fitting.min_conf
+        min_kp = self.cfg.filter.min_tracked_keypoints
+        fcfg = self.cfg.filter
+        while True:
+            item: _FitIn | None = self._fit_box.get(_POLL_S)
+            if item is None:
+                if self._fit_box.drained:
+                    break
+                continue
+            if self._abort.is_set():
+                continue
+            t0 = time.perf_counter()
+            pose = None
+            kp3d = item.kp3d
+            if kp3d is not None and _n_good(kp3d.conf, thr) >= min_kp:
+                if self.tracking.state == "lost":
+                    self.fitter.reset()
+                    self._pose_filter.reset()
+                try:
+                    pose = self.fitter.fit(kp3d, self._fit_cameras(kp3d) or None)
+                except MocapError as e:
+                    log.error("fitting: %s", e)
+                    pose = None
+                if pose is not None and not (pose.is_finite() and np.isfinite(pose.joints_m).all()):
+                    log.warning("fitting: non-finite pose dropped")
+                    pose = None
+            t1 = time.perf_counter()
+            self.metrics.stage("fitting", t1 - t0)
+            item.trace.stages_ms["fitting"] = (t1 - t0) * 1e3
+            if pose is not None and fcfg.enabled and fcfg.target == "pose":
+                pose = self._filter_pose(pose)
+            state = self.tracking.update(item.timestamp_ns, pose is not None)
+            out = None
+            if pose is not None:
+                out = dataclasses.replace(pose, tracking=state, seq=item.seq, timestamp_ns=item.timestamp_ns)
+                self._last_pose = out
+            elif state == "lost" and self._last_pose is not None:
+                # sinks hear about the loss with the last good pose (hold-or-neutral is theirs)
+                out = dataclasses.replace(self._last_pose, tracking="lost", seq=item.seq,
+                                          timestamp_ns=item.timestamp_ns)
+            t2 = time.perf_counter()
+            self.metrics.stage("filter", t2 - t1)
+            item.trace.stages_ms["filter"] = (t2 - t1) * 1e3
+            e2e_ms = None
+            if out is not None:
+                out = dataclasses.replace(out, timings_ms=dict(item.trace.stages_ms))
+                e2e = (time.monotonic_ns() - item.trace.start_ns) * 1e-9
+                self._fanout.publish(out)
+                self.published += 1
+                self.metrics.e2e(e2e)
+                e2e_ms = e2e * 1e3
+                self._dispatch.offer("pose", out)
+                if self._recorder is not None:
+                    self._recorder.put("write_pose", out)
+            self.results += 1
+            if self.on_result is not None:
+                self.on_result(FrameResult(item.seq, item.timestamp_ns, item.views, kp3d, out, state,
+                                           dict(item.trace.stages_ms), e2e_ms))
+        self._done.set()
+
+    def _filter_pose(self, pose: BodyPose) -> BodyPose:
+        vec = np.concatenate([pose.pose_aa.ravel(), pose.trans_m, [pose.scale]])
+        if pose.frame != getattr(self, "_pose_filter_frame", None):
+            self._pose_filter.reset()
+            self._pose_filter_frame = pose.frame
+        f = self._pose_filter(vec, pose.timestamp_ns)
+        aa, trans, scale = f[:72].reshape(24, 3), f[72:75], float(f[75])
+        body = self._body
+        if body is None:
+            return dataclasses.replace(pose, pose_aa=aa, trans_m=trans, scale=scale)
+        joints = body.joints(aa.ravel()[None], pose.betas, trans[None], scale)[0]
+        kps = body.keypoints(aa.ravel()[None], pose.betas, trans[None], scale)[0]
+        return dataclasses.replace(pose, pose_aa=aa, trans_m=trans, scale=scale, joints_m=joints, keypoints_m=kps)
+
+    # -- control ----------------------------------------------------------
+    def estop(self, latched: bool = True) -> None:
+        """Emergency stop: every hardware sink goes to its safe state at once."""
+        self.estopped = True
+        log.warning("EMERGENCY STOP (latched=%s)", latched)
+        if self._fanout is not None:
+            self._fanout.estop(latched=latched)
+
+    def clear_estop(self) -> None:
+        self.estopped = False
+        fn = getattr(self._fanout, "clear_estop", None)
+        if fn is not None:
+            fn()
+
+    # -- shutdown ---------------------------------------------------------
+    def wait_done(self, timeout: float | None = None) -> bool:
+        """Wait until every source ended and the last frame went through (file replay)."""
+        return self._done.wait(timeout)
+
+    def stop(self, timeout: float = 5.0, force: bool = False) -> bool:
+        """Ordered shutdown within ``timeout``: stop intake, let the stages
+        drain (skipped when ``force``), sinks to safe state, flush the
+        recording. Returns True when everything finished in time."""
+        if self._stopped:
+            return True
+        self._stopped = True
+        end = time.monotonic() + timeout
+        ok = True
+        self._stop_intake.set()
+        if force:
+            self._abort.set()
+        # drain: source threads close their mailboxes, the close propagates stage by stage
+        drain_until = end - min(1.5, 0.4 * timeout)
+        for w in self.workers.values():
+            w.join(max(drain_until - time.monotonic(), 0.0))
+        for t in self._threads:
+            t.join(max(drain_until - time.monotonic(), 0.0))
+        if any(t.is_alive() for t in self._threads):
+            log.warning("pipeline did not drain in time: abandoning queued frames")
+            self._abort.set()
+            self._fusion_box.close()
+            self._fit_box.close()
+            for t in self._threads:
+                t.join(max(min(0.3, end - time.monotonic()), 0.0))
+            ok = False
+        if self._fanout is not None:
+            try:
+                self._fanout.stop()
+            except Exception as e:
+                log.error("sinks: stop failed: %s", e)
+                ok = False
+        if self._recorder is not None:
+            ok &= self._recorder.close(max(end - time.monotonic(), 0.5))
+        self._dispatch.stop(0.5)
+        self._done.set()
+        return ok
+
+    # -- stats ------------------------------------------------------------
+    def stats(self) -> dict:
+        drops = {f"perception:{n}": w.box.drops for n, w in self.workers.items()}
+        for k, v in self._fusion_box.drops.items():
+            drops[f"fusion:{k}"] = v
+        drops["fit"] = self._fit_box.drops
+        if self._recorder is not None:
+            drops["recorder"] = self._recorder.drops
+        sinks = {}
+        for s in self._sinks:
+            try:
+                sinks[getattr(s, "name", type(s).__name__)] = dict(s.stats())
+            except Exception:
+                pass
+        return {
+            "cameras": {n: w.stats() for n, w in self.workers.items()},
+            "drops": drops,
+            "tracking": {"state": self.tracking.state, "ratio": self.tracking.ratio,
+                         "losses": self.tracking.losses, "reacquisitions": self.tracking.reacquisitions},
+            "published": self.published,
+            "results": self.results,
+            "sinks": sinks,
+            "estop": self.estopped,
+            "multiview": self.multiview,
+        }
+
+    def fps(self, stage: str = "publish") -> float:
+        return self.metrics.rates[stage].rate()
+
+    def status_line(self) -> str:
+        """Short STATUS= text: fps and tracking state."""
+        st = self.tracking.state or "no person"
+        cams = sum(1 for w in self.workers.values() if w.up)
+        return (f"{self.fps('publish'):.1f} poses/s, {st}, {self.tracking.ratio * 100:.0f}% tracked, "
+                f"{cams}/{len(self.workers)} cameras up")
+
+
+__all__ = ["Pipeline", "Components", "default_components", "FrameResult", "Trace", "sanitize_keypoints", "N_KP"]

@@ -1,0 +1,323 @@
+"""``mocapd run``: the service around the pipeline.
+
+The shape is uvicorn's ``Server``: ``startup()`` → ``main_loop()`` →
+``shutdown()`` inside :meth:`Service.capture_signals`. Signal handlers only
+set flags (and wake the main loop through ``signal.set_wakeup_fd``):
+
+- SIGTERM / SIGINT: ordered shutdown within ``daemon.shutdown_timeout_s``
+  (stop intake, drain, sinks to their safe state, flush the recording);
+  a second SIGINT skips the draining.
+- SIGHUP: reload the config if it validates (``RELOADING=1``, the pipeline is
+  rebuilt, ``READY=1`` again after its first frame); otherwise log every
+  problem and keep running with the old one.
+- SIGUSR1: emergency stop (latched) of every sink.
+
+sd_notify: ``READY=1`` only once a camera delivered a first good frame,
+``STATUS=`` every ``daemon.status_interval_s``, ``WATCHDOG=1`` every half
+``WATCHDOG_USEC`` but only while frames arrive, ``STOPPING=1`` on shutdown.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import select
+import signal
+import socket
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+from mocapd.daemon.config import Config, load_config
+from mocapd.daemon.errors import ConfigError, MocapError
+from mocapd.daemon.notify import Notifier
+from mocapd.daemon.pipeline import Components, Pipeline
+
+log = logging.getLogger("mocapd.service")
+
+HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGUSR1)
+
+_PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
+
+
+class JournalFormatter(logging.Formatter):
+    """One line per record; under systemd (``JOURNAL_STREAM`` set) each line
+    starts with its syslog priority ``<N>`` so journald files it at that level."""
+
+    def __init__(self, journal: bool):
+        super().__init__("%(levelname)s %(name)s: %(message)s")
+        self.journal = journal
+
+    def format(self, record: logging.LogRecord) -> str:
+        s = super().format(record).replace("\n", "\n  ")
+        if self.journal:
+            return f"<{_PRIORITY.get(record.levelno, 6)}>{s}"
+        return s
+
+
+def setup_service_logging(level: str = "info", verbose: bool = False) -> None:
+    h = logging.StreamHandler(sys.stderr)
+    h.setFormatter(JournalFormatter(bool(os.environ.get("JOURNAL_STREAM"))))
+    root = logging.getLogger()
+    for old in list(root.handlers):
+        root.removeHandler(old)
+    root.addHandler(h)
+    root.setLevel(logging.DEBUG if verbose else getattr(logging, level.upper(), logging.INFO))
+
+
+class _RegistryProxy:
+    """A collector that serves the *current* pipeline's metrics (survives reloads)."""
+
+    def __init__(self, svc: Service):
+        self.svc = svc
+
+    def describe(self):
+        return []
+
+    def collect(self):
+        p = self.svc.pipeline
+        if p is not None:
+            yield from p.metrics.registry.collect()
+
+
+class Service:
+    """The daemon. ``components`` replaces the real stages (tests use fakes)."""
+
+    def __init__(self, config_path: str | Path | None, components: Components | None = None,
+                 notifier: Notifier | None = None, exit_when_done: bool = True):
+        self.config_path = config_path
+        self.components = components
+        self.notify = notifier or Notifier()
+        self.exit_when_done = exit_when_done
+        self.cfg: Config | None = None
+        self.pipeline: Pipeline | None = None
+        self.metrics_server = None
+        self.preview = None
+        self.should_exit = False
+        self.force_exit = False
+        self.reload_requested = False
+        self.estop_requested = False
+        self.estop_latched = False
+        self.ready_sent = False
+        self.reloads = 0
+        self.reload_failures = 0
+        self._interrupts = 0
+        self._wake_r: socket.socket | None = None
+        self._wake_w: socket.socket | None = None
+        self.started = threading.Event()  # tests: the main loop is running
+
+    # -- signals ------------------------------------------------------------
+    @contextmanager
+    def capture_signals(self):
+        if threading.current_thread() is not threading.main_thread():
+            yield  # signals can only be handled in the main thread
+            return
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        old_fd = signal.set_wakeup_fd(self._wake_w.fileno(), warn_on_full_buffer=False)
+        original = {s: signal.signal(s, self.handle_signal) for s in HANDLED_SIGNALS}
+        try:
+            yield
+        finally:
+            for s, h in original.items():
+                signal.signal(s, h)
+            signal.set_wakeup_fd(old_fd)
+            self._wake_r.close()
+            self._wake_w.close()
+            self._wake_r = self._wake_w = None
+
+    def handle_signal(self, sig: int, frame) -> None:  # only sets flags
+        if sig == signal.SIGHUP:
+            self.reload_requested = True
+        elif sig == signal.SIGUSR1:
+            self.estop_requested = True
+        else:
+            if sig == signal.SIGINT and self.should_exit:
+                self.force_exit = True
+            self.should_exit = True
+
+    def request_estop(self) -> None:
+        """Thread-safe e-stop request (the preview page's button)."""
+        self.estop_requested = True
+        self._wake()
+
+    def _wake(self) -> None:
+        if self._wake_w is not None:
+            try:
+                self._wake_w.send(b"\0")
+            except OSError:
+                pass
+
+    # -- run ----------------------------------------------------------------
+    def run(self) -> int:
+        with self.capture_signals():
+            try:
+                self.startup()
+            except BaseException:
+                self._teardown_pipeline(force=True)
+                raise
+            if not self.should_exit:
+                self.main_loop()
+            ok = self.shutdown()
+        return 0 if ok else 1
+
+    def _build(self, cfg: Config) -> Pipeline:
+        p = Pipeline(cfg, self.components)
+        if self.preview is not None:
+            p.add_frame_listener(self.preview.publish_frame)
+            p.add_keypoint_listener(self.preview.publish_keypoints)
+            p.add_pose_listener(self.preview.publish_pose)
+        p.start()
+        if self.estop_latched:
+            p.estop(latched=True)
+        return p
+
+    def startup(self) -> None:
+        """Load and validate the config (ConfigError names the key), start
+        metrics, preview and the pipeline. READY=1 comes later, with the first frame."""
+        self.cfg = load_config(self.config_path)
+        if not self.cfg.cameras:
+            raise ConfigError(f"{self.cfg.source}: cameras: at least one [[cameras]] entry is needed")
+        if logging.getLogger().level != logging.DEBUG:
+            logging.getLogger().setLevel(getattr(logging, self.cfg.daemon.log_level.upper()))
+        self._start_preview(self.cfg)
+        self.pipeline = self._build(self.cfg)
+        self._start_metrics(self.cfg)
+        log.info("mocapd running (pid %d, config %s)", os.getpid(), self.cfg.source)
+
+    def _start_metrics(self, cfg: Config) -> None:
+        if not cfg.metrics.enabled:
+            return
+        from prometheus_client import CollectorRegistry
+
+        from mocapd.daemon.metrics import MetricsServer
+
+        reg = CollectorRegistry(auto_describe=False)
+        reg.register(_RegistryProxy(self))
+        try:
+            self.metrics_server = MetricsServer(reg, cfg.metrics.host, cfg.metrics.port)
+            log.info("metrics on %s", self.metrics_server.url)
+        except OSError as e:
+            log.error("metrics: cannot listen on %s:%d: %s (running without)", cfg.metrics.host, cfg.metrics.port, e)
+
+    def _start_preview(self, cfg: Config) -> None:
+        if not cfg.preview.enabled:
+            return
+        try:
+            from mocapd.daemon.preview import PreviewServer
+        except ImportError as e:
+            log.info("preview not available: %s", e)
+            return
+        try:
+            self.preview = PreviewServer.from_config(cfg.preview, on_estop=self.request_estop).start()
+            log.info("preview on %s", self.preview.url)
+        except Exception as e:  # the page is optional: never fail the daemon for it
+            log.error("preview: cannot start: %s", e)
+            self.preview = None
+
+    def main_loop(self) -> None:
+        self.started.set()
+        wd = self.notify.watchdog_interval_s
+        status_every = self.cfg.daemon.status_interval_s
+        next_status = time.monotonic()
+        next_wd = time.monotonic()
+        while not self.should_exit:
+            now = time.monotonic()
+            deadlines = [next_status, now + 0.5]
+            if wd:
+                deadlines.append(next_wd)
+            timeout = max(min(deadlines) - now, 0.0)
+            if not self.ready_sent:
+                timeout = min(timeout, 0.05)  # READY=1 promptly after the first frame
+            if self._wake_r is not None:
+                r, _, _ = select.select([self._wake_r], [], [], timeout)
+                if r:
+                    try:
+                        while self._wake_r.recv(64):
+                            pass
+                    except (BlockingIOError, OSError):
+                        pass
+            else:
+                time.sleep(timeout)
+            now = time.monotonic()
+            if self.estop_requested:
+                self.estop_requested = False
+                self.estop_latched = True
+                self.pipeline.estop(latched=True)
+                if self.preview is not None:
+                    self.preview.set_estop(True)
+            if self.reload_requested:
+                self.reload_requested = False
+                self.reload()
+                next_status = now
+            p = self.pipeline
+            if not self.ready_sent and p.first_frame:
+                self.ready_sent = True
+                self.notify.ready(p.status_line())
+                log.info("first frame: ready")
+            if wd and now >= next_wd:
+                next_wd = now + wd
+                if p.frames_flowing(wd):
+                    self.notify.watchdog()
+            if now >= next_status:
+                next_status = now + status_every
+                self.notify.status(p.status_line())
+            if self.exit_when_done and p.wait_done(0):
+                log.info("every source ended: stopping")
+                self.should_exit = True
+
+    def reload(self) -> bool:
+        """Re-read the config; apply it when it validates, else keep the old one."""
+        try:
+            new = load_config(self.config_path)
+            if not new.cameras:
+                raise ConfigError(f"{new.source}: cameras: at least one [[cameras]] entry is needed")
+        except ConfigError as e:
+            self.reload_failures += 1
+            log.error("reload refused, keeping the running config:\n%s", e)
+            self.notify.status(f"reload refused: {str(e).splitlines()[0]}")
+            return False
+        log.info("reloading config %s", new.source)
+        self.notify.reloading()
+        self.ready_sent = False
+        self._teardown_pipeline(force=False)
+        try:
+            self.pipeline = self._build(new)
+            self.cfg = new
+        except MocapError as e:
+            self.reload_failures += 1
+            log.error("reload failed (%s): restarting with the previous config", e)
+            self.pipeline = self._build(self.cfg)
+            return False
+        self.reloads += 1
+        return True
+
+    def _teardown_pipeline(self, force: bool) -> bool:
+        if self.pipeline is None:
+            return True
+        timeout = self.cfg.daemon.shutdown_timeout_s if self.cfg else 5.0
+        ok = self.pipeline.stop(timeout=timeout, force=force)
+        return ok
+
+    def shutdown(self) -> bool:
+        """Ordered: STOPPING=1, stop intake and drain within the limit, sinks
+        to safe state, recording flushed, then the endpoints."""
+        log.info("shutting down%s", " (forced)" if self.force_exit else "")
+        self.notify.stopping()
+        t0 = time.monotonic()
+        ok = self._teardown_pipeline(force=self.force_exit)
+        if self.metrics_server is not None:
+            self.metrics_server.close()
+            self.metrics_server = None
+        if self.preview is not None:
+            try:
+                self.preview.stop()
+            except Exception as e:
+                log.debug("preview stop: %s", e)
+            self.preview = None
+        self.notify.close()
+        log.info("stopped in %.2f s%s", time.monotonic() - t0, "" if ok else " (not everything finished in time)")
+        return ok

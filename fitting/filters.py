@@ -1,0 +1,127 @@
+"""Temporal filtering and the tracking state.
+
+:class:`OneEuroFilter` is the One Euro filter of Casiez, Roussel and Vogel
+(CHI 2012), vectorised over any array shape: each element gets its own
+adaptive cutoff ``min_cutoff + beta * |dx/dt|``. Time comes from the values'
+capture timestamps (integer ns), never from the wall clock, so a replay gives
+the same answer as the live run and two replays give the same bytes.
+
+:class:`TrackingState` turns "was there a good pose in this frame" into the
+state every sink receives with each pose: ``tracking``, ``lost`` (no good
+pose for ``lost_after_s``) and ``reacquired`` (the first good pose after a
+loss; the next one is ``tracking`` again).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def _alpha(cutoff_hz: np.ndarray | float, dt_s: float) -> np.ndarray | float:
+    """Smoothing factor of a first-order low-pass at ``cutoff_hz`` for a step ``dt_s``."""
+    tau = 1.0 / (2.0 * math.pi * np.asarray(cutoff_hz, dtype=np.float64))
+    return 1.0 / (1.0 + tau / dt_s)
+
+
+class OneEuroFilter:
+    """One Euro filter over arrays of a fixed shape.
+
+    min_cutoff_hz: cutoff at zero speed (lower = smoother when still).
+    beta: speed coefficient (higher = less lag when moving).
+    d_cutoff_hz: cutoff of the derivative's own low-pass.
+
+    ``__call__(x, t_ns, valid=None)``: ``x`` any shape (float); ``valid`` an
+    optional boolean mask broadcastable to ``x`` (e.g. ``conf > 0`` as
+    ``(26, 1)`` for ``(26, 3)`` keypoints). Invalid elements keep their last
+    output and are started afresh when they become valid again, so a keypoint
+    that vanished does not drag the filter when it returns.
+    """
+
+    def __init__(self, min_cutoff_hz: float = 1.0, beta: float = 0.0, d_cutoff_hz: float = 1.0):
+        if min_cutoff_hz <= 0 or d_cutoff_hz <= 0 or beta < 0:
+            raise ValueError("OneEuroFilter needs min_cutoff_hz > 0, d_cutoff_hz > 0, beta >= 0")
+        self.min_cutoff_hz = float(min_cutoff_hz)
+        self.beta = float(beta)
+        self.d_cutoff_hz = float(d_cutoff_hz)
+        self.reset()
+
+    def reset(self) -> None:
+        self._x: np.ndarray | None = None
+        self._dx: np.ndarray | None = None
+        self._seen: np.ndarray | None = None
+        self._t_ns: int | None = None
+
+    def __call__(self, x, t_ns: int, valid=None) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        v = np.isfinite(x)
+        if valid is not None:
+            v = v & np.broadcast_to(np.asarray(valid, dtype=bool), x.shape)
+        if self._x is None or self._x.shape != x.shape:
+            self._x = np.where(v, x, np.nan)
+            self._dx = np.zeros_like(x)
+            self._seen = v.copy()
+            self._t_ns = int(t_ns)
+            return self._x.copy()
+        dt = (int(t_ns) - self._t_ns) * 1e-9
+        if dt <= 0:  # same or older timestamp: nothing to integrate
+            return self._x.copy()
+        fresh = v & ~self._seen  # (re)appearing elements start at their value
+        upd = v & self._seen
+        dx = np.where(upd, (x - np.nan_to_num(self._x)) / dt, 0.0)
+        dx_hat = self._dx + _alpha(self.d_cutoff_hz, dt) * (dx - self._dx)
+        cutoff = self.min_cutoff_hz + self.beta * np.abs(dx_hat)
+        a = _alpha(cutoff, dt)
+        x_hat = np.nan_to_num(self._x) + a * (x - np.nan_to_num(self._x))
+        new_x = np.where(upd, x_hat, np.where(fresh, x, self._x))
+        self._dx = np.where(upd, dx_hat, 0.0)
+        self._x = new_x
+        self._seen = v.copy()
+        self._t_ns = int(t_ns)
+        return new_x.copy()
+
+
+class TrackingState:
+    """tracking / lost / reacquired, from per-frame "good pose" decisions.
+
+    ``update(t_ns, good) -> str | None``: the state to send with this frame's
+    pose, or ``None`` while nothing has ever been tracked. A frame without a
+    good pose keeps ``tracking`` until ``lost_after_s`` has passed since the
+    last good one (short dropouts are bridged), then ``lost``.
+    """
+
+    def __init__(self, lost_after_s: float = 0.5):
+        self.lost_after_s = float(lost_after_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self.state: str | None = None
+        self._last_good_ns: int | None = None
+        self.frames = 0
+        self.good_frames = 0
+        self.losses = 0
+        self.reacquisitions = 0
+
+    def update(self, t_ns: int, good: bool) -> str | None:
+        self.frames += 1
+        if good:
+            self.good_frames += 1
+            self._last_good_ns = int(t_ns)
+            if self.state == "lost":
+                self.state = "reacquired"
+                self.reacquisitions += 1
+            else:
+                self.state = "tracking"
+            return self.state
+        if self.state is None:
+            return None
+        if self.state != "lost" and (int(t_ns) - self._last_good_ns) * 1e-9 >= self.lost_after_s:
+            self.state = "lost"
+            self.losses += 1
+        return self.state
+
+    @property
+    def ratio(self) -> float:
+        """Fraction of frames so far with a good pose."""
+        return self.good_frames / self.frames if self.frames else 0.0

@@ -1,0 +1,296 @@
+"""Fakes for the daemon tests: cameras, detector, lifting, fitter, sinks.
+
+They keep the contracts of the real parts (docs/architecture.md): a camera
+raises DeviceNotAvailable while unplugged and DeviceIOError when a read
+fails, a sink's ``submit`` never blocks and drops the oldest value of its
+small queue, the detector returns None when nobody is in view.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+
+import numpy as np
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.daemon.errors import DeviceIOError, DeviceNotAvailable
+from mocapd.daemon.pipeline import Components
+from mocapd.drivers.frame import Frame
+from mocapd.fitting.types import BodyPose, Keypoints2p5D, Keypoints3D
+
+W, H = 64, 48
+BASE_UV = np.stack([np.linspace(10, 50, 26), np.linspace(5, 40, 26)], axis=1)
+
+
+class FakeRig:
+    """Shared state of fake cameras: which are unplugged, per-frame meta flags."""
+
+    def __init__(self, fps: float = 200.0, n_frames: int | None = None, file_time: bool = False, meta_fn=None):
+        self.fps = fps
+        self.n_frames = n_frames
+        self.file_time = file_time  # timestamps from the frame index (like a video file)
+        self.meta_fn = meta_fn or (lambda cam, seq: {})
+        self.unplugged: set[str] = set()
+        self.opens = collections.Counter()
+        self.lock = threading.Lock()
+
+    def open_camera(self, cfg, model=None):
+        return FakeCamera(self, cfg.name, model)
+
+
+class FakeCamera:
+    def __init__(self, rig: FakeRig, name: str, model):
+        self.rig, self.name, self.camera_model = rig, name, model
+        self.seq = 0
+        self.is_open = False
+        self.eof = False
+        self._next = None
+        self.stats = {"reconnects": 0, "failures": 0}
+
+    def open(self):
+        if self.name in self.rig.unplugged:
+            raise DeviceNotAvailable(f"{self.name}: no such device")
+        self.rig.opens[self.name] += 1
+        self.is_open = True
+        self._next = time.monotonic()
+        return self
+
+    def read(self, timeout: float):
+        if self.name in self.rig.unplugged:
+            self.is_open = False
+            raise DeviceIOError(f"{self.name}: device vanished")
+        if self.rig.n_frames is not None and self.seq >= self.rig.n_frames:
+            self.eof = True
+            return None
+        if not self.rig.file_time:
+            delay = self._next - time.monotonic()
+            if delay > 0:
+                time.sleep(min(delay, timeout))
+            self._next = max(self._next + 1.0 / self.rig.fps, time.monotonic() - 0.05)
+        ts = int(self.seq * 1e9 / self.rig.fps) if self.rig.file_time else time.monotonic_ns()
+        img = np.full((H, W, 3), self.seq % 256, np.uint8)
+        f = Frame(self.name, img, ts, seq=self.seq, camera_model=self.camera_model,
+                  meta=self.rig.meta_fn(self.name, self.seq))
+        self.seq += 1
+        return f
+
+    def close(self):
+        self.is_open = False
+
+
+class FakeDetector:
+    """uv = a fixed pattern moved by the frame's seq; ``meta`` flags: nan, none."""
+
+    def __init__(self, cfg=None):
+        self.calls = 0
+
+    def process(self, frame: Frame):
+        self.calls += 1
+        if frame.meta.get("none"):
+            return None
+        uv = BASE_UV + 0.01 * frame.seq
+        if frame.meta.get("nan"):
+            uv = np.full_like(uv, np.nan)
+        return Keypoints2p5D(frame.camera, frame.timestamp_ns, uv, np.zeros(26), np.full(26, 0.9), seq=frame.seq)
+
+    def reset(self):
+        pass
+
+
+def fake_lift(kp, camera, scale_m=None, root_depth_m=None, depth_m=None):
+    n = camera.undistort_points(kp.uv_px)
+    xyz = np.concatenate([n * 3.0, np.full((26, 1), 3.0)], axis=1)
+    return Keypoints3D(kp.timestamp_ns, xyz, kp.conf, frame=f"camera:{kp.camera}")
+
+
+def fake_triangulate(cams, uv, conf, min_views=2, **kw):
+    xyz = np.zeros((uv.shape[1], 3))
+    for c, u in zip(cams, uv, strict=True):
+        n = c.undistort_points(u)
+        xyz += c.cam_to_world(np.concatenate([n * 3.0, np.full((len(n), 1), 3.0)], axis=1))
+    used = conf > 0
+    return xyz / len(cams), conf.min(axis=0), used
+
+
+class FakeFitter:
+    def __init__(self, cfg=None, delay_s: float = 0.0):
+        self.delay_s = delay_s
+        self.body = None
+        self.resets = 0
+        self.fits = []
+
+    def fit(self, kp: Keypoints3D, cameras=None) -> BodyPose:
+        if self.delay_s:
+            time.sleep(self.delay_s)
+        self.fits.append((kp.frame, kp.cameras))
+        good = kp.conf > 0
+        trans = kp.xyz_m[good].mean(axis=0)
+        aa = np.zeros((24, 3))
+        aa[0, 0] = 0.001 * kp.seq
+        return BodyPose(kp.timestamp_ns, aa, np.zeros(10), trans, 1.0, np.tile(trans, (24, 1)), kp.xyz_m,
+                        frame=kp.frame)
+
+    def reset(self):
+        self.resets += 1
+
+
+class FakeSink:
+    """A sink with the contract's shape: own thread, bounded drop-oldest queue."""
+
+    def __init__(self, name="list", queue_len=4, stall: threading.Event | None = None, work_s=0.0):
+        self.name = name
+        self.q: collections.deque = collections.deque(maxlen=queue_len)
+        self.cv = threading.Condition()
+        self.stall = stall
+        self.work_s = work_s
+        self.received: list[BodyPose] = []
+        self.submitted = 0
+        self.drops = 0
+        self.stopped = False
+        self.safe_state = False
+        self.estopped = False
+        self._t = None
+
+    def start(self):
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def submit(self, pose):
+        with self.cv:
+            if len(self.q) == self.q.maxlen:
+                self.drops += 1
+            self.q.append(pose)
+            self.submitted += 1
+            self.cv.notify()
+
+    def _run(self):
+        while True:
+            with self.cv:
+                self.cv.wait_for(lambda: self.q or self.stopped)
+                if self.stopped:
+                    return
+                pose = self.q.popleft()
+            if self.stall is not None:
+                self.stall.wait()
+            if self.work_s:
+                time.sleep(self.work_s)
+            self.received.append(pose)
+
+    def stop(self, timeout=1.0):
+        with self.cv:
+            self.stopped = True
+            self.cv.notify_all()
+        if self.stall is not None:
+            self.stall.set()
+        self._t.join(timeout)
+        self.safe_state = True
+
+    def stats(self):
+        return {"submitted": self.submitted, "drops": self.drops, "sent": len(self.received)}
+
+
+class FakeFanout:
+    def __init__(self, sinks):
+        self.sinks = list(sinks)
+        self.estops = []
+
+    def start(self):
+        for s in self.sinks:
+            s.start()
+
+    def publish(self, pose):
+        for s in self.sinks:
+            s.submit(pose)
+
+    def stop(self):
+        for s in self.sinks:
+            s.stop(1.0)
+
+    def estop(self, latched=True):
+        self.estops.append(latched)
+        for s in self.sinks:
+            s.estopped = True
+
+
+class FakeGrouper:
+    """Groups frames of the named cameras whose timestamps lie within tolerance."""
+
+    def __init__(self, names, tolerance_ms, max_wait_ms):
+        self.names = list(names)
+        self.tol = int(tolerance_ms * 1e6)
+        self.wait = int(max_wait_ms * 1e6)
+        self.open: list[dict] = []  # [{ts, frames}]
+
+    def push(self, frame):
+        for s in self.open:
+            if abs(frame.timestamp_ns - s["ts"]) <= self.tol and frame.camera not in s["frames"]:
+                s["frames"][frame.camera] = frame
+                return
+        self.open.append({"ts": frame.timestamp_ns, "frames": {frame.camera: frame}})
+        self.open.sort(key=lambda s: s["ts"])
+
+    def poll(self, now_ns):
+        import types
+
+        out, keep = [], []
+        for s in self.open:
+            if len(s["frames"]) == len(self.names) or now_ns - s["ts"] > self.wait:
+                out.append(types.SimpleNamespace(timestamp_ns=s["ts"],
+                                                 frames={n: s["frames"].get(n) for n in self.names}))
+            else:
+                keep.append(s)
+        self.open = keep
+        return out
+
+
+def calibration_for(names):
+    cams = {}
+    for i, n in enumerate(names):
+        c = CameraModel.from_fov(n, (W, H), 60.0)
+        ang = 0.3 * i
+        R = np.array([[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]])
+        cams[n] = c.with_pose(R, np.array([0.1 * i, 0, 0]))
+    return cams
+
+
+def make_components(rig: FakeRig, sinks=None, fitter: FakeFitter | None = None, calibration=None,
+                    recorder=None) -> Components:
+    sinks = [FakeSink()] if sinks is None else sinks
+    fitter = fitter or FakeFitter()
+    return Components(
+        open_camera=rig.open_camera,
+        make_detector=FakeDetector,
+        lift=fake_lift,
+        triangulate=fake_triangulate,
+        make_fitter=lambda cfg: fitter,
+        build_sinks=lambda outputs, d: sinks,
+        make_fanout=FakeFanout,
+        make_grouper=FakeGrouper,
+        make_recorder=recorder,
+        load_calibration=(lambda p: calibration) if calibration is not None else None,
+    )
+
+
+def config(n_cams=1, calibrated=False, tmp=None, **sections):
+    from mocapd.daemon.config import validate_dict
+
+    d = {"cameras": [{"name": f"cam{i}", "kind": "fake", "read_timeout_s": 0.2, "reconnect_max_s": 0.2}
+                     for i in range(n_cams)],
+         "metrics": {"enabled": False}, "preview": {"enabled": False}}
+    if calibrated:
+        d["rig"] = {"calibration": "calib.toml"}
+    for k, v in sections.items():
+        d[k] = v
+    src = str(tmp / "mocapd.toml") if tmp else "<test>"
+    return validate_dict(d, src)
+
+
+def wait_until(pred, timeout=5.0, step=0.01):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()

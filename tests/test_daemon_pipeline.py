@@ -1,0 +1,296 @@
+"""Pipeline, mailboxes and filters, with fakes (each test takes about a second)."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from daemon_fakes import (  # noqa: E402
+    FakeFitter,
+    FakeRig,
+    FakeSink,
+    calibration_for,
+    config,
+    make_components,
+    wait_until,
+)
+
+from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox  # noqa: E402
+from mocapd.daemon.pipeline import Pipeline, sanitize_keypoints  # noqa: E402
+from mocapd.fitting.filters import OneEuroFilter, TrackingState  # noqa: E402
+from mocapd.fitting.types import Keypoints2p5D  # noqa: E402
+
+
+# ------------------------------------------------------------------ mailbox
+def test_mailbox_latest_value_wins_and_counts_drops():
+    mb = Mailbox("x")
+    assert mb.put(1) and not mb.put(2) and not mb.put(3)
+    assert mb.get(0) == 3 and mb.drops == 2
+    assert mb.get(0.01) is None
+    mb.close()
+    with pytest.raises(Closed):
+        mb.put(4)
+    assert mb.drained
+
+
+def test_mailbox_close_wakes_waiting_consumer():
+    mb = Mailbox()
+    out = []
+    t = threading.Thread(target=lambda: out.append(mb.get(5)))
+    t.start()
+    time.sleep(0.05)
+    mb.close()
+    t.join(1)
+    assert not t.is_alive() and out == [None]
+
+
+def test_lossless_mailbox_applies_backpressure_in_order():
+    mb = Mailbox(lossless=True)
+    got = []
+
+    def consume():
+        while not mb.drained:
+            v = mb.get(0.05)
+            if v is not None:
+                got.append(v)
+                time.sleep(0.001)
+
+    t = threading.Thread(target=consume)
+    t.start()
+    for i in range(200):
+        mb.put(i)
+    mb.close()
+    t.join(5)
+    assert got == list(range(200)) and mb.drops == 0
+
+
+def test_keyed_mailbox_one_slot_per_key():
+    kb = KeyedMailbox()
+    kb.put("a", 1)
+    kb.put("b", 2)
+    kb.put("a", 3)
+    assert kb.get_all(0) == {"a": 3, "b": 2}
+    assert kb.drops == {"a": 1} and kb.get_all(0.01) == {}
+
+
+# ------------------------------------------------------------------ filters
+def test_one_euro_smooths_noise_and_follows_motion():
+    rng = np.random.default_rng(0)
+    t = np.arange(600) * int(1e9 / 60)
+    truth = np.stack([0.1 * np.sin(np.arange(600) / 60 * 2 * np.pi * 0.05)] * 3, axis=1)
+    noisy = truth + rng.normal(0, 0.02, truth.shape)
+    f = OneEuroFilter(min_cutoff_hz=1.0, beta=0.5, d_cutoff_hz=1.0)
+    out = np.array([f(x, ti) for x, ti in zip(noisy, t, strict=True)])
+    err_raw = np.abs(noisy - truth)[60:].mean()
+    err_f = np.abs(out - truth)[60:].mean()
+    assert err_f < 0.6 * err_raw
+    # a higher beta follows a fast step with less lag
+    step = np.r_[np.zeros(30), np.ones(30)]
+    lags = []
+    for beta in (0.0, 5.0):
+        f = OneEuroFilter(1.0, beta, 1.0)
+        y = np.array([f([s], ti)[0] for s, ti in zip(step, t, strict=False)])
+        lags.append(y[40])
+    assert lags[1] > lags[0] + 0.1
+
+
+def test_one_euro_invalid_elements_hold_and_restart():
+    f = OneEuroFilter(1.0, 0.0, 1.0)
+    dt = int(1e9 / 30)
+    f(np.array([0.0, 0.0]), 0)
+    y = f(np.array([5.0, np.nan]), dt)
+    assert np.isfinite(y).all() and y[1] == 0.0  # NaN input holds the last output
+    y = f(np.array([5.0, 9.0]), 2 * dt, valid=np.array([True, True]))
+    assert y[1] == 9.0  # a returning element starts at its value, not dragged from the past
+    assert f(np.array([7.0, 9.0]), 2 * dt)[0] == y[0]  # same timestamp: no update
+
+
+def test_tracking_state_transitions():
+    s = TrackingState(lost_after_s=0.5)
+    ms = 1_000_000
+    assert s.update(0, False) is None
+    assert s.update(10 * ms, True) == "tracking"
+    assert s.update(300 * ms, False) == "tracking"  # short dropout bridged
+    assert s.update(600 * ms, False) == "lost"
+    assert s.update(700 * ms, True) == "reacquired"
+    assert s.update(710 * ms, True) == "tracking"
+    assert s.losses == 1 and s.reacquisitions == 1 and 0 < s.ratio < 1
+
+
+def test_sanitize_keypoints_removes_nan():
+    uv = np.ones((26, 2))
+    uv[3] = np.nan
+    kp = Keypoints2p5D("c", 0, uv, np.zeros(26), np.full(26, 0.9))
+    k2 = sanitize_keypoints(kp)
+    assert k2.conf[3] == 0 and np.isfinite(k2.uv_px).all() and k2.conf[0] == 0.9
+    assert sanitize_keypoints(Keypoints2p5D("c", 0, np.full((26, 2), np.nan), np.zeros(26), np.ones(26))) is None
+
+
+# ------------------------------------------------------------------ pipeline
+def _run(pipe, seconds):
+    pipe.start()
+    time.sleep(seconds)
+    return pipe.stop(timeout=3)
+
+
+def test_single_camera_publishes_with_timings_and_latency():
+    rig = FakeRig(fps=100)
+    sink = FakeSink()
+    pipe = Pipeline(config(1), make_components(rig, [sink]))
+    listened = {"frame": 0, "kp": 0, "pose": 0}
+    pipe.add_frame_listener(lambda f: listened.__setitem__("frame", listened["frame"] + 1))
+    pipe.add_keypoint_listener(lambda c, k: listened.__setitem__("kp", listened["kp"] + 1))
+    pipe.add_pose_listener(lambda p: listened.__setitem__("pose", listened["pose"] + 1))
+    assert _run(pipe, 0.6)
+    assert len(sink.received) > 20 and sink.safe_state
+    p = sink.received[-1]
+    assert p.tracking == "tracking" and {"perception", "fusion", "fitting", "filter"} <= set(p.timings_ms)
+    summ = pipe.metrics.summary()
+    assert summ["e2e"]["count"] == pipe.published and 0 < summ["e2e"]["p50"] < 100
+    assert all(v > 0 for v in listened.values())
+    # timestamps increase and every pose carries its capture timestamp
+    ts = [q.timestamp_ns for q in sink.received]
+    assert ts == sorted(ts)
+
+
+def test_camera_vanishes_and_returns_pipeline_recovers():
+    rig = FakeRig(fps=100)
+    sink = FakeSink(queue_len=1000)
+    pipe = Pipeline(config(1, filter={"lost_after_s": 0.1}), make_components(rig, [sink]))
+    pipe.start()
+    assert wait_until(lambda: len(sink.received) > 10)
+    rig.unplugged.add("cam0")
+    assert wait_until(lambda: not pipe.workers["cam0"].up)
+    n_down = len(sink.received)
+    time.sleep(0.4)
+    rig.unplugged.clear()
+    assert wait_until(lambda: len(sink.received) > n_down + 10, timeout=5)
+    st = pipe.stats()["cameras"]["cam0"]
+    assert pipe.stop(3)
+    assert st["reconnects"] >= 1 and st["failures"] >= 1 and st["up"]
+    states = [p.tracking for p in sink.received]
+    assert "lost" not in states or "reacquired" in states[states.index("lost"):]
+    assert rig.opens["cam0"] >= 2
+
+
+def test_multiview_triangulates_and_degrades_when_a_camera_is_lost():
+    names = ["cam0", "cam1", "cam2"]
+    rig = FakeRig(fps=100)
+    fitter = FakeFitter()
+    sink = FakeSink(queue_len=1000)
+    pipe = Pipeline(config(3, calibrated=True), make_components(rig, [sink], fitter, calibration_for(names)))
+    assert pipe.multiview
+    pipe.start()
+    assert wait_until(lambda: len(fitter.fits) > 10)
+    assert fitter.fits[-1] == ("world", ("cam0", "cam1", "cam2"))
+    rig.unplugged.update({"cam1", "cam2"})
+    n = len(fitter.fits)
+    assert wait_until(lambda: len(fitter.fits) > n + 30, timeout=5)
+    # one view left: lifted, still in the world frame, no restart
+    assert fitter.fits[-1] == ("world", ("cam0",))
+    rig.unplugged.clear()
+    assert wait_until(lambda: fitter.fits[-1] == ("world", ("cam0", "cam1", "cam2")), timeout=5)
+    assert pipe.stop(3)
+
+
+def test_stalled_sink_does_not_slow_capture_and_counts_drops():
+    def run(stalled: bool):
+        rig = FakeRig(fps=100)
+        stall = threading.Event()
+        sinks = [FakeSink("ok", queue_len=4), FakeSink("stuck", queue_len=4, stall=stall if stalled else None)]
+        pipe = Pipeline(config(1), make_components(rig, sinks))
+        pipe.start()
+        time.sleep(0.8)
+        stats = pipe.stats()
+        e2e = pipe.metrics.summary()["e2e"]
+        frames = stats["cameras"]["cam0"]["frames"]
+        pipe.stop(3)
+        return frames, e2e, sinks
+
+    f0, e0, _ = run(False)
+    f1, e1, sinks = run(True)
+    assert f1 >= 0.8 * f0  # capture keeps its rate
+    assert e1["p50"] < max(3 * e0["p50"], 5.0)  # latency up to the hand-over unchanged
+    assert sinks[1].drops > 10 and len(sinks[1].received) <= 1
+    assert len(sinks[0].received) > 30  # the healthy sink is not held back
+
+
+def test_nan_keypoints_publish_nothing():
+    rig = FakeRig(fps=100, meta_fn=lambda cam, seq: {"nan": True})
+    sink = FakeSink()
+    pipe = Pipeline(config(1), make_components(rig, [sink]))
+    assert _run(pipe, 0.4)
+    assert pipe.stats()["cameras"]["cam0"]["frames"] > 10
+    assert sink.submitted == 0 and pipe.published == 0
+
+
+def test_nan_frames_between_good_ones_are_skipped():
+    rig = FakeRig(fps=100, n_frames=60, file_time=True, meta_fn=lambda cam, seq: {"nan": seq % 3 == 1})
+    results = []
+    pipe = Pipeline(config(1), make_components(rig, [FakeSink(queue_len=100)]), lossless=True,
+                    on_result=results.append)
+    pipe.start()
+    assert pipe.wait_done(5)
+    pipe.stop(2)
+    assert len(results) == 60
+    for r in results:
+        bad = r.seq % 3 == 2  # seq counts from 1
+        assert (r.pose is None) == bad, r.seq
+        if r.pose is not None:
+            assert r.pose.is_finite()
+
+
+def test_lossless_replay_is_deterministic_and_complete():
+    def once():
+        rig = FakeRig(fps=60, n_frames=80, file_time=True, meta_fn=lambda cam, seq: {"none": 30 <= seq < 70})
+        res = []
+        pipe = Pipeline(config(2, calibrated=True, filter={"lost_after_s": 0.2}),
+                        make_components(rig, [FakeSink(queue_len=200)], FakeFitter(),
+                                        calibration_for(["cam0", "cam1"])),
+                        lossless=True, on_result=res.append)
+        pipe.start()
+        assert pipe.wait_done(10)
+        pipe.stop(2)
+        return res
+
+    a, b = once(), once()
+    assert len(a) == len(b) == 80
+    for x, y in zip(a, b, strict=True):
+        assert x.timestamp_ns == y.timestamp_ns and x.tracking == y.tracking
+        assert (x.pose is None) == (y.pose is None)
+        if x.pose is not None:
+            assert np.array_equal(x.pose.trans_m, y.pose.trans_m)
+    states = [r.tracking for r in a]
+    assert states[0] == "tracking" and "lost" in states and "reacquired" in states
+
+
+def test_keypoint_filter_smooths_world_points():
+    rig = FakeRig(fps=60, n_frames=40, file_time=True)
+    res_on, res_off = [], []
+    for enabled, res in ((True, res_on), (False, res_off)):
+        pipe = Pipeline(config(1, filter={"enabled": enabled, "min_cutoff_hz": 0.2}),
+                        make_components(FakeRig(fps=60, n_frames=40, file_time=True), [FakeSink(queue_len=100)]),
+                        lossless=True, on_result=res.append)
+        pipe.start()
+        assert pipe.wait_done(5)
+        pipe.stop(2)
+    assert rig is not None
+    last_on, last_off = res_on[-1].kp3d.xyz_m, res_off[-1].kp3d.xyz_m
+    assert not np.allclose(last_on, last_off)  # the moving pattern lags behind when filtered
+
+
+def test_estop_reaches_the_fanout():
+    rig = FakeRig(fps=50)
+    sinks = [FakeSink()]
+    comp = make_components(rig, sinks)
+    pipe = Pipeline(config(1), comp)
+    pipe.start()
+    pipe.estop()
+    assert sinks[0].estopped and pipe.stats()["estop"]
+    pipe.stop(2)
