@@ -1,0 +1,41 @@
+"""``mocapd estop``: latch (or ``--clear``) the emergency stop of the running daemon.
+
+Talks to the daemon's control socket (see :mod:`mocapd.daemon.control`).
+Exit status 0 when the daemon answered, 1 when none is running or it refused.
+The same latch is tripped by ``kill -USR1 <pid>``.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+from mocapd.daemon.control import send_command, socket_path
+from mocapd.daemon.errors import DeviceNotAvailable
+
+
+def add_arguments(p) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--clear", action="store_true", help="clear a latched e-stop (motion resumes with a ramp)")
+    g.add_argument("--status", action="store_true", help="only print whether the e-stop is latched")
+    p.add_argument("--socket", default=None, help=f"control socket (default {socket_path()})")
+    p.add_argument("--json", action="store_true", help="print the daemon's whole reply as JSON")
+
+
+def main(args) -> int:
+    cmd = "clear" if args.clear else "status" if args.status else "estop"
+    try:
+        reply = send_command(cmd, args.socket)
+    except DeviceNotAvailable as e:
+        print(f"mocapd estop: {e}", file=sys.stderr)
+        return 1
+    if not reply.get("ok"):
+        print(f"mocapd estop: daemon refused: {reply.get('error')}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(reply, indent=2))
+    else:
+        state = "LATCHED" if reply["estop"] else "clear"
+        why = f" ({reply['reason']})" if reply.get("reason") else ""
+        print(f"e-stop {state}{why}; {len(reply.get('sinks', {}))} sink(s)")
+    return 0

@@ -1,0 +1,199 @@
+"""Local control of a running daemon: e-stop over a Unix socket and SIGUSR1.
+
+The daemon (``mocapd.daemon.service``) calls :func:`start_control` with its
+:class:`~mocapd.daemon.sinks.SinkFanout` once the sinks exist, and
+:func:`install_estop_signal` from the main thread. Then:
+
+- ``kill -USR1 <pid>`` latches the e-stop (the handler only sets a flag);
+- ``mocapd estop`` / ``mocapd estop --clear`` / ``mocapd estop --status``
+  talk to the socket ``<runtime dir>/control.sock``.
+
+Runtime dir: ``$MOCAPD_RUNTIME_DIR``, else ``$RUNTIME_DIRECTORY`` (systemd
+``RuntimeDirectory=``), else ``$XDG_RUNTIME_DIR/mocapd``, else
+``/tmp/mocapd-<uid>``; created 0700, the socket is 0600 (only the daemon's
+user can stop or clear).
+
+Wire format: the client sends one line of JSON ``{"cmd": "estop" | "clear" |
+"status"}`` and reads one line of JSON back: ``{"ok": true, "estop": bool,
+"reason": str, "trips": int, "sinks": {...stats...}}`` or ``{"ok": false,
+"error": str}``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import threading
+from collections.abc import Callable
+from pathlib import Path
+
+from mocapd.daemon.errors import DeviceNotAvailable, MocapError
+
+log = logging.getLogger(__name__)
+SOCKET_NAME = "control.sock"
+
+
+def runtime_dir() -> Path:
+    for var in ("MOCAPD_RUNTIME_DIR", "RUNTIME_DIRECTORY"):
+        if os.environ.get(var):
+            return Path(os.environ[var].split(":")[0])
+    if os.environ.get("XDG_RUNTIME_DIR"):
+        return Path(os.environ["XDG_RUNTIME_DIR"]) / "mocapd"
+    return Path(f"/tmp/mocapd-{os.getuid()}")
+
+
+def socket_path(rdir: str | Path | None = None) -> Path:
+    return Path(rdir) / SOCKET_NAME if rdir is not None else runtime_dir() / SOCKET_NAME
+
+
+class ControlServer:
+    """Serves e-stop / clear / status for a fan-out on a Unix stream socket (own thread)."""
+
+    def __init__(self, fanout, path: str | Path | None = None,
+                 status_extra: Callable[[], dict] | None = None) -> None:
+        self.fanout = fanout
+        self.path = Path(path) if path is not None else socket_path()
+        self.status_extra = status_extra
+        self._sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    def start(self) -> ControlServer:
+        self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        if self.path.exists():
+            if _alive(self.path):
+                raise DeviceNotAvailable(f"{self.path}: another mocapd is already serving control here")
+            self.path.unlink()
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        old = os.umask(0o177)
+        try:
+            s.bind(str(self.path))
+        finally:
+            os.umask(old)
+        s.listen(4)
+        s.settimeout(0.25)
+        self._sock = s
+        self._thread = threading.Thread(target=self._serve, name="control", daemon=True)
+        self._thread.start()
+        log.info("control socket %s", self.path)
+        return self
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                break
+            with conn:
+                conn.settimeout(1.0)
+                try:
+                    line = _readline(conn)
+                    reply = self.handle(line)
+                except (OSError, ValueError) as e:
+                    reply = {"ok": False, "error": str(e)}
+                try:
+                    conn.sendall((json.dumps(reply) + "\n").encode())
+                except OSError:
+                    pass
+
+    def handle(self, line: str) -> dict:
+        try:
+            msg = json.loads(line) if line.strip().startswith("{") else {"cmd": line.strip()}
+        except json.JSONDecodeError as e:
+            return {"ok": False, "error": f"bad request: {e}"}
+        cmd = msg.get("cmd")
+        if cmd == "estop":
+            self.fanout.estop(True, reason=str(msg.get("reason") or "mocapd estop"))
+            log.warning("e-stop latched by control socket")
+        elif cmd == "clear":
+            self.fanout.estop(False)
+            log.warning("e-stop cleared by control socket")
+        elif cmd != "status":
+            return {"ok": False, "error": f"unknown command {cmd!r} (estop, clear, status)"}
+        out = {"ok": True, "estop": self.fanout.latch.tripped, "reason": self.fanout.latch.reason,
+               "trips": self.fanout.latch.trips, "sinks": self.fanout.stats()}
+        if self.status_extra is not None:
+            out.update(self.status_extra())
+        return out
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._sock is not None:
+            try:
+                self._sock.close()
+            except OSError:
+                pass
+        if self._thread is not None:
+            self._thread.join(2.0)
+        try:
+            self.path.unlink()
+        except OSError:
+            pass
+
+
+def _readline(conn: socket.socket, limit: int = 65536) -> str:
+    buf = b""
+    while b"\n" not in buf and len(buf) < limit:
+        chunk = conn.recv(4096)
+        if not chunk:
+            break
+        buf += chunk
+    return buf.split(b"\n", 1)[0].decode("utf-8", "replace")
+
+
+def _alive(path: Path) -> bool:
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(0.5)
+    try:
+        s.connect(str(path))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def start_control(fanout, path: str | Path | None = None, status_extra=None) -> ControlServer:
+    """What the daemon calls once its sinks exist; ``.stop()`` the result at shutdown."""
+    return ControlServer(fanout, path, status_extra).start()
+
+
+def install_estop_signal(fanout, signum: int = signal.SIGUSR1) -> Callable[[], None]:
+    """SIGUSR1 latches the e-stop. Main thread only. Returns a function restoring the old handler.
+
+    The handler only trips the lock-free latch (attribute writes), which the
+    sink threads poll every tick."""
+    latch = fanout.latch
+
+    def _handler(_sig, _frame):
+        latch.trip("SIGUSR1")
+
+    old = signal.signal(signum, _handler)
+    return lambda: signal.signal(signum, old)
+
+
+def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0) -> dict:
+    """Send one command to a running daemon; raises DeviceNotAvailable when none listens."""
+    p = Path(path) if path is not None else socket_path()
+    s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    s.settimeout(timeout)
+    try:
+        s.connect(str(p))
+        s.sendall((json.dumps({"cmd": cmd}) + "\n").encode())
+        line = _readline(s)
+    except (FileNotFoundError, ConnectionRefusedError) as e:
+        raise DeviceNotAvailable(f"no running mocapd at {p} ({e.strerror})") from e
+    except OSError as e:
+        raise DeviceNotAvailable(f"control socket {p}: {e}") from e
+    finally:
+        s.close()
+    try:
+        reply = json.loads(line)
+    except json.JSONDecodeError as e:
+        raise MocapError(f"control socket {p}: bad reply {line!r}") from e
+    return reply

@@ -1,0 +1,467 @@
+"""Sinks: where poses go. Each sink has its own thread and a bounded queue.
+
+- :class:`Sink`: ``start()``, ``submit(pose)`` (never blocks: a full queue drops
+  its oldest pose and counts it), ``stop(timeout)``, ``stats()``, ``name``.
+- :class:`EventSink`: handles every pose it dequeues (VMC, WebSocket, files).
+- :class:`HardwareSink`: ticks at ``rate_hz`` whether or not poses arrive
+  (so the watchdog can act on silence), takes the newest pose, retargets it,
+  passes it through the safety layer and sends the result. Port loss is
+  reported and retried with bounded exponential back-off; the other sinks
+  carry on (each has its own thread).
+- :func:`build_sinks` builds the enabled sinks of a config, :class:`SinkFanout`
+  publishes to all of them and owns the e-stop latch they share.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, SafetyError
+from mocapd.drivers.outputs.safety import EstopLatch, SafetyLayer, check_wire
+from mocapd.fitting.types import BodyPose
+
+log = logging.getLogger(__name__)
+
+
+class _RateMeter:
+    """Events per second over the last few seconds."""
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window = window_s
+        self.t: deque[float] = deque(maxlen=4096)
+
+    def tick(self, now: float) -> None:
+        self.t.append(now)
+
+    def rate(self, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        while self.t and now - self.t[0] > self.window:
+            self.t.popleft()
+        if len(self.t) < 2:
+            return 0.0
+        span = max(now - self.t[0], self.t[-1] - self.t[0])
+        return (len(self.t) - 1) / span if span > 0 else 0.0
+
+
+class Sink:
+    """Base of every sink: a thread, a bounded drop-oldest queue, counters."""
+
+    kind = "sink"
+
+    def __init__(self, name: str, queue_len: int = 4) -> None:
+        self.name = name
+        self._queue: deque[BodyPose] = deque()
+        self._queue_len = max(1, int(queue_len))
+        self._cv = threading.Condition()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.latch = EstopLatch()
+        self.submitted = 0
+        self.drops = 0
+        self.processed = 0
+        self.errors = 0
+        self.last_error = ""
+        self._rate = _RateMeter()
+
+    # ---------------------------------------------------------------- public
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._thread_main, name=f"sink-{self.name}", daemon=True)
+        self._thread.start()
+
+    def submit(self, pose: BodyPose) -> None:
+        """Queue a pose; never blocks (drops the oldest when full)."""
+        with self._cv:
+            self.submitted += 1
+            if len(self._queue) >= self._queue_len:
+                self._queue.popleft()
+                self.drops += 1
+            self._queue.append(pose)
+            self._cv.notify()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop the thread (hardware: ease to neutral, then safe off), within ``timeout`` seconds."""
+        self._stop_timeout = float(timeout)
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        t = self._thread
+        if t is not None:
+            t.join(timeout + 0.5)
+            if t.is_alive():
+                log.warning("sink %s did not stop within %.1f s", self.name, timeout)
+        self._thread = None
+
+    def estop(self, reason: str = "estop") -> None:
+        self.latch.trip(reason)
+
+    def stats(self) -> dict:
+        return {"name": self.name, "kind": self.kind, "rate_hz": round(self._rate.rate(), 2),
+                "submitted": self.submitted, "processed": self.processed, "drops": self.drops,
+                "errors": self.errors, "last_error": self.last_error,
+                "queue": len(self._queue), "running": self._thread is not None and self._thread.is_alive()}
+
+    # -------------------------------------------------------------- internal
+    def _pop(self, timeout: float) -> BodyPose | None:
+        with self._cv:
+            if not self._queue and not self._stop.is_set():
+                self._cv.wait(timeout)
+            return self._queue.popleft() if self._queue else None
+
+    def _pop_latest(self) -> BodyPose | None:
+        """Newest queued pose; older ones are superseded (not counted as drops)."""
+        with self._cv:
+            if not self._queue:
+                return None
+            p = self._queue[-1]
+            self._queue.clear()
+            return p
+
+    def _error(self, e: BaseException) -> None:
+        self.errors += 1
+        self.last_error = f"{type(e).__name__}: {e}"
+
+    def _thread_main(self) -> None:
+        try:
+            self._run()
+        except Exception as e:  # a sink's bug must not take the daemon down; it is reported
+            self._error(e)
+            log.exception("sink %s crashed", self.name)
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+
+class EventSink(Sink):
+    """Handles each pose it dequeues: ``_open()``, ``_handle(pose)``, ``_close()``."""
+
+    def __init__(self, name: str, queue_len: int = 4, reconnect_max_s: float = 5.0) -> None:
+        super().__init__(name, queue_len)
+        self.reconnect_max_s = reconnect_max_s
+        self.connected = False
+
+    def _open(self) -> None: ...
+    def _handle(self, pose: BodyPose) -> None: ...
+    def _close(self) -> None: ...
+
+    def _run(self) -> None:
+        backoff = 0.1
+        while not self._stop.is_set():
+            if not self.connected:
+                try:
+                    self._open()
+                    self.connected, backoff = True, 0.1
+                except (DeviceError, OSError) as e:
+                    self._error(e)
+                    log.warning("sink %s: open failed (%s), retry in %.1f s", self.name, e, backoff)
+                    self._stop.wait(backoff)
+                    backoff = min(backoff * 2, self.reconnect_max_s)
+                    continue
+            pose = self._pop(0.2)
+            if pose is None:
+                continue
+            try:
+                self._handle(pose)
+                self.processed += 1
+                self._rate.tick(time.monotonic())
+            except (DeviceError, OSError) as e:
+                self._error(e)
+                log.warning("sink %s: %s; reconnecting", self.name, e)
+                self._safe_close()
+            except MocapError as e:
+                self._error(e)
+        # drain what is left (files keep every pose they were given)
+        while (pose := self._pop_latest_all()) is not None:
+            try:
+                self._handle(pose)
+                self.processed += 1
+            except Exception as e:  # noqa: BLE001 - reported, shutdown goes on
+                self._error(e)
+                break
+        self._safe_close()
+
+    def _pop_latest_all(self) -> BodyPose | None:
+        with self._cv:
+            return self._queue.popleft() if self._queue and self.connected else None
+
+    def _safe_close(self) -> None:
+        if self.connected:
+            try:
+                self._close()
+            except Exception as e:  # noqa: BLE001
+                self._error(e)
+        self.connected = False
+
+    def stats(self) -> dict:
+        return {**super().stats(), "connected": self.connected}
+
+
+class HardwareSink(Sink):
+    """Retarget → safety → driver, ticking at ``rate_hz``.
+
+    The safety layer cannot be skipped: ``_tick`` is the only caller of the
+    driver's ``send`` and it sends only what ``SafetyLayer.step`` returned,
+    re-checked by ``check_wire``.
+    """
+
+    def __init__(self, cfg, driver, retargeter, name: str | None = None,
+                 clock=time.monotonic, reconnect_max_s: float = 5.0) -> None:
+        super().__init__(name or cfg.sink_name, cfg.queue)
+        self.kind = cfg.kind
+        self.cfg = cfg
+        self.driver = driver
+        self.retarget = retargeter
+        self.clock = clock
+        self.period = 1.0 / cfg.rate_hz
+        self.reconnect_max_s = reconnect_max_s
+        self.safety = SafetyLayer(retargeter.neutral, retargeter.lo, retargeter.hi, retargeter.max_speed,
+                                  hold_s=cfg.hold_s, watchdog_s=cfg.watchdog_s, ramp_s=cfg.ramp_s,
+                                  ease_fraction=cfg.ease_fraction, max_dt=max(2.5 * self.period, 0.02),
+                                  latch=self.latch)
+        self.connected = False
+        self.reconnects = 0
+        self.sent = 0
+        self.safe_offs = 0
+        self._off_applied = False
+        self._next_retry = 0.0
+        self._backoff = 0.1
+        self._next_input_poll = 0.0
+        self.last_command: np.ndarray | None = None
+        b = driver.budget()
+        self.budget = b
+        if not b.fits:
+            log.warning("output %s does not fit its link: %s (lower rate_hz or channels, or raise baudrate)",
+                        self.name, b.line())
+
+    # the safety layer shares the sink's latch; a fan-out swaps in its shared one
+    @property
+    def latch(self) -> EstopLatch:
+        return self._latch
+
+    @latch.setter
+    def latch(self, v: EstopLatch) -> None:
+        self._latch = v
+        if hasattr(self, "safety"):
+            self.safety.latch = v
+
+    def _connect(self, now: float) -> None:
+        try:
+            self.driver.open()
+            self.driver.enable()
+        except (DeviceError, OSError) as e:
+            self._error(e)
+            self.driver.close()
+            log.warning("output %s: %s; retry in %.1f s", self.name, e, self._backoff)
+            self._next_retry = now + self._backoff
+            self._backoff = min(self._backoff * 2, self.reconnect_max_s)
+            return
+        if self.reconnects or self.sent:
+            log.info("output %s: reconnected", self.name)
+        self.connected, self._backoff = True, 0.1
+        self.reconnects += 1
+        self._off_applied = False
+        # the device may have power-cycled: start again from neutral with the ramp
+        self.safety.reset(now)
+
+    def _lost(self, e: Exception, now: float) -> None:
+        self._error(e)
+        log.warning("output %s: %s; reconnecting in %.1f s (other sinks carry on)", self.name, e, self._backoff)
+        self.driver.close()
+        self.connected = False
+        self._next_retry = now + self._backoff
+        self._backoff = min(self._backoff * 2, self.reconnect_max_s)
+
+    def _poll_estop_input(self, now: float) -> None:
+        path = self.cfg.estop_input
+        if not path or now < self._next_input_poll:
+            return
+        self._next_input_poll = now + 0.05
+        if estop_input_active(path, self.cfg.estop_input_mode):
+            self.latch.trip(f"estop input {path}")
+
+    def _tick(self, now: float) -> None:
+        pose = self._pop_latest()
+        if pose is not None:
+            cmds = self.retarget.commands(pose.pose_aa) if pose.is_finite() else np.full(len(self.retarget), np.nan)
+            self.safety.update(cmds, pose.tracking, now)
+            self.processed += 1
+        self._poll_estop_input(now)
+        if not self.connected and now >= self._next_retry:
+            self._connect(now)
+        out = self.safety.step(now)
+        if not self.connected:
+            return
+        try:
+            if out is None:
+                if not self._off_applied:
+                    self.driver.safe_off()
+                    self._off_applied = True
+                    self.safe_offs += 1
+                    log.warning("output %s: e-stop (%s): actuators off", self.name, self.latch.reason)
+                return
+            if self._off_applied:
+                self.driver.enable()
+                self._off_applied = False
+            self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi))
+            self.last_command = out
+            self.sent += 1
+            self._rate.tick(now)
+        except DeviceError as e:
+            self._lost(e, now)
+        except SafetyError as e:  # cannot happen after SafetyLayer.step; refuse and report
+            self._error(e)
+
+    def _run(self) -> None:
+        next_t = self.clock()
+        while not self._stop.is_set():
+            self._tick(self.clock())
+            next_t += self.period
+            delay = next_t - self.clock()
+            if delay < -self.period:  # fell behind (stall): do not burst to catch up
+                next_t = self.clock()
+                delay = 0.0
+            if delay > 0:
+                self._stop.wait(delay)
+        self._shutdown(getattr(self, "_stop_timeout", 2.0))
+
+    def _shutdown(self, timeout: float) -> None:
+        """Ease to neutral (slew-limited) for at most half the timeout, then safe off and close."""
+        deadline = self.clock() + timeout / 2
+        if self.connected and not self.latch.tripped:
+            while not self.safety.at_neutral(1e-6) and self.clock() < deadline:
+                out = self.safety.ease_to_neutral(self.clock())
+                try:
+                    self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi))
+                except (DeviceError, SafetyError) as e:
+                    self._error(e)
+                    break
+                time.sleep(self.period)
+        if self.connected:
+            try:
+                self.driver.safe_off()
+            except DeviceError as e:
+                self._error(e)
+        self.driver.close()
+        self.connected = False
+
+    def stats(self) -> dict:
+        return {**super().stats(), **self.safety.stats(), "connected": self.connected,
+                "reconnects": max(0, self.reconnects - 1), "commands_sent": self.sent,
+                "bytes_sent": getattr(self.driver.link, "bytes_sent", 0),
+                "link_utilisation": round(self.budget.utilisation, 3)}
+
+
+def estop_input_active(path: str, mode: str) -> bool:
+    """Whether an e-stop input trips: ``exists`` (a file), ``high``/``low`` (a GPIO value file).
+
+    GPIO modes fail safe: an unreadable input counts as tripped."""
+    p = Path(path)
+    if mode == "exists":
+        return p.exists()
+    try:
+        v = p.read_text().strip()[:1]
+    except OSError:
+        return True
+    return v == ("1" if mode == "high" else "0")
+
+
+# ------------------------------------------------------------------- building
+HARDWARE = ("maestro", "dynamixel", "ssc32", "odrive", "cubemars", "dbc")
+
+
+def build_sink(cfg, config_dir: str | Path | None = None) -> Sink:
+    """One sink from its ``[[outputs]]`` table (the vendor library is imported only here)."""
+    k = cfg.kind
+    if k in HARDWARE:
+        from mocapd.drivers.outputs.hardware import make_driver
+        from mocapd.drivers.outputs.retarget import Retargeter
+
+        return HardwareSink(cfg, make_driver(cfg, config_dir), Retargeter(cfg.channels))
+    if k == "vmc":
+        from mocapd.drivers.outputs.vmc import VmcSink
+
+        return VmcSink(cfg)
+    if k == "websocket":
+        from mocapd.drivers.outputs.websocket import WebSocketSink
+
+        return WebSocketSink(cfg)
+    if k in ("bvh", "amass"):
+        p = Path(cfg.path).expanduser()
+        if not p.is_absolute() and config_dir is not None:
+            p = Path(config_dir) / p
+        if k == "bvh":
+            from mocapd.drivers.outputs.bvh import BvhSink
+
+            return BvhSink(cfg, p)
+        from mocapd.drivers.outputs.amass import AmassSink
+
+        return AmassSink(cfg, p)
+    raise ConfigError(f"output kind {k!r} is not a pose sink here (the recorder is wired by the daemon)")
+
+
+def build_sinks(outputs, config_dir: str | Path | None = None) -> list[Sink]:
+    """The enabled sinks of ``outputs`` (list of OutputConfig); names made unique."""
+    sinks: list[Sink] = []
+    names: set[str] = set()
+    for cfg in outputs:
+        if not cfg.enabled or cfg.kind == "recorder":
+            continue
+        s = build_sink(cfg, config_dir)
+        base, n = s.name, 2
+        while s.name in names:
+            s.name = f"{base}{n}"
+            n += 1
+        names.add(s.name)
+        sinks.append(s)
+    return sinks
+
+
+class SinkFanout:
+    """Publishes each pose to every sink; holds the e-stop latch they all share."""
+
+    def __init__(self, sinks: list[Sink]) -> None:
+        self.sinks = list(sinks)
+        self.latch = EstopLatch()
+        for s in self.sinks:
+            s.latch = self.latch
+
+    def start(self) -> None:
+        for s in self.sinks:
+            s.start()
+
+    def publish(self, pose: BodyPose) -> None:
+        for s in self.sinks:
+            s.submit(pose)
+
+    def stop(self, timeout: float = 2.0) -> None:
+        """Stop all sinks in parallel (each eases to neutral and switches off within ``timeout``)."""
+        ts = [threading.Thread(target=s.stop, args=(timeout,), daemon=True) for s in self.sinks]
+        for t in ts:
+            t.start()
+        for t in ts:
+            t.join(timeout + 1.0)
+
+    def estop(self, latched: bool = True, reason: str = "estop") -> None:
+        """Trip the shared latch (latched=False clears it)."""
+        if latched:
+            self.latch.trip(reason)
+        else:
+            self.latch.clear()
+
+    def clear_estop(self) -> None:
+        self.latch.clear()
+
+    @property
+    def estopped(self) -> bool:
+        return self.latch.tripped
+
+    def stats(self) -> dict[str, dict]:
+        return {s.name: s.stats() for s in self.sinks}

@@ -1,0 +1,88 @@
+"""ROBOTIS Dynamixel Protocol 2.0 packets (Sync Write of goal positions, torque).
+
+Packet: ``FF FF FD 00 | ID | LEN_L LEN_H | INST | params | CRC_L CRC_H`` with
+LEN = len(stuffed INST+params) + 2 (CRC) — i.e. params + 3 before stuffing.
+Byte stuffing: within INST..params, every ``FF FF FD`` gets an extra ``FD``.
+CRC-16/BUYPASS (poly 0x8005, init 0, not reflected) over header..params.
+Source: ROBOTIS e-manual "Protocol 2.0".
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+HEADER = b"\xff\xff\xfd\x00"
+BROADCAST_ID = 0xFE
+PING = 0x01
+READ = 0x02
+WRITE = 0x03
+SYNC_WRITE = 0x83
+
+
+def _crc_table() -> list[int]:
+    table = []
+    for i in range(256):
+        c = i << 8
+        for _ in range(8):
+            c = ((c << 1) ^ 0x8005) if c & 0x8000 else (c << 1)
+        table.append(c & 0xFFFF)
+    return table
+
+
+_TABLE = _crc_table()
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/BUYPASS: poly 0x8005, init 0, no reflection, no final XOR."""
+    crc = 0
+    for b in data:
+        crc = ((crc << 8) ^ _TABLE[((crc >> 8) ^ b) & 0xFF]) & 0xFFFF
+    return crc
+
+
+def stuff(body: bytes) -> bytes:
+    """Insert an extra 0xFD after every FF FF FD inside INST..params."""
+    out = bytearray()
+    for b in body:
+        out.append(b)
+        if len(out) >= 3 and out[-3:] == b"\xff\xff\xfd":
+            out.append(0xFD)
+    return bytes(out)
+
+
+def packet(dxl_id: int, instruction: int, params: bytes = b"") -> bytes:
+    if not 0 <= dxl_id <= 0xFE:
+        raise ValueError(f"Dynamixel id {dxl_id} out of range")
+    body = stuff(bytes([instruction]) + bytes(params))
+    n = len(body) + 2
+    head = HEADER + bytes([dxl_id, n & 0xFF, (n >> 8) & 0xFF])
+    crc = crc16(head + body)
+    return head + body + bytes([crc & 0xFF, crc >> 8])
+
+
+def ping(dxl_id: int) -> bytes:
+    return packet(dxl_id, PING)
+
+
+def write(dxl_id: int, address: int, data: bytes) -> bytes:
+    return packet(dxl_id, WRITE, address.to_bytes(2, "little") + bytes(data))
+
+
+def sync_write(address: int, length: int, data: Mapping[int, bytes]) -> bytes:
+    params = bytearray(address.to_bytes(2, "little") + length.to_bytes(2, "little"))
+    for dxl_id, d in data.items():
+        if len(d) != length:
+            raise ValueError(f"id {dxl_id}: {len(d)} bytes, expected {length}")
+        params.append(dxl_id)
+        params += d
+    return packet(BROADCAST_ID, SYNC_WRITE, bytes(params))
+
+
+def sync_goal_positions(positions: Mapping[int, int], address: int = 116) -> bytes:
+    """Sync Write of 4-byte goal positions (counts, signed little endian) for several ids."""
+    return sync_write(address, 4, {i: int(p).to_bytes(4, "little", signed=True) for i, p in positions.items()})
+
+
+def sync_torque(ids, enable: bool, address: int = 64) -> bytes:
+    """Sync Write of Torque Enable (1 byte) for several ids."""
+    return sync_write(address, 1, {i: bytes([1 if enable else 0]) for i in ids})

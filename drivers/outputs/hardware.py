@@ -1,0 +1,359 @@
+"""Hardware transports (serial, CAN) and one driver per rig kind.
+
+A driver turns the safety layer's (C,) commands into wire bytes or CAN frames
+and knows its kind's start / safe-off sequences:
+
+| kind      | unit  | enable (start, reconnect, e-stop clear) | safe off (stop, e-stop)      |
+| --------- | ----- | --------------------------------------- | ---------------------------- |
+| maestro   | us    | —                                       | target 0 = no pulses (limp)  |
+| ssc32     | us    | —                                       | ``#<ch>P0`` (pulses off)     |
+| dynamixel | deg/rad/turns | Sync Write Torque Enable = 1    | Sync Write Torque Enable = 0 |
+| odrive    | turns | Set_Axis_State CLOSED_LOOP (8)          | Set_Axis_State IDLE (1)      |
+| cubemars  | rad   | enter MIT motor mode                    | exit motor mode              |
+| dbc       | any   | —                                       | — (last safe value stays)    |
+
+Drivers are only ever called by :class:`mocapd.daemon.sinks.HardwareSink`,
+which passes every command through :mod:`mocapd.drivers.outputs.safety` and
+:func:`~mocapd.drivers.outputs.safety.check_wire` first.
+
+:func:`link_budget` says whether a rig fits its link at a command rate
+(serial 8N1 = 10 bits per byte; CAN frames with worst-case bit stuffing).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mocapd.daemon.errors import ConfigError, DeviceIOError, DeviceNotAvailable
+from mocapd.drivers.outputs import cubemars, dynamixel, maestro, odrive, ssc32
+
+log = logging.getLogger(__name__)
+
+DEFAULT_BAUD = {"maestro": 115200, "dynamixel": 57600, "ssc32": 115200,
+                "odrive": 1_000_000, "cubemars": 1_000_000, "dbc": 500_000}
+
+
+# ------------------------------------------------------------------ transports
+class SerialLink:
+    """A pyserial port from a URL (``/dev/ttyACM0``, ``loop://``, ``spy://...``)."""
+
+    def __init__(self, url: str, baudrate: int, write_timeout: float = 0.05) -> None:
+        self.url, self.baudrate, self.write_timeout = url, int(baudrate), write_timeout
+        self.serial = None
+        self.bytes_sent = 0
+
+    def open(self) -> None:
+        import serial
+
+        try:
+            self.serial = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0,
+                                                write_timeout=self.write_timeout)
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise DeviceNotAvailable(f"serial port {self.url}: {e}") from e
+
+    @property
+    def is_open(self) -> bool:
+        return self.serial is not None and self.serial.is_open
+
+    def write(self, data: bytes) -> None:
+        if not self.is_open:
+            raise DeviceIOError(f"serial port {self.url} is not open")
+        try:
+            n = self.serial.write(data)
+            if n != len(data):
+                raise DeviceIOError(f"serial port {self.url}: short write {n}/{len(data)}")
+        except DeviceIOError:
+            raise
+        except Exception as e:  # SerialException, OSError, loop:// queue.Full: all mean "port gone/stuck"
+            raise DeviceIOError(f"serial port {self.url}: write failed: {e!r}") from e
+        self.bytes_sent += len(data)
+
+    def close(self) -> None:
+        s, self.serial = self.serial, None
+        if s is not None:
+            try:
+                s.close()
+            except Exception:  # closing a port that vanished must not raise
+                pass
+
+
+class CanLink:
+    """A python-can bus (``interface`` socketcan, virtual, slcan, ...) on ``channel``."""
+
+    def __init__(self, channel: str, interface: str, bitrate: int) -> None:
+        self.channel, self.interface, self.bitrate = channel, interface, int(bitrate)
+        self.bus = None
+        self.frames_sent = 0
+        self.bytes_sent = 0
+
+    def open(self) -> None:
+        import can
+
+        try:
+            self.bus = can.Bus(channel=self.channel, interface=self.interface, bitrate=self.bitrate)
+        except (can.CanError, OSError, ValueError, ImportError) as e:
+            raise DeviceNotAvailable(f"CAN {self.interface}:{self.channel}: {e}") from e
+
+    @property
+    def is_open(self) -> bool:
+        return self.bus is not None
+
+    def write(self, arbitration_id: int, data: bytes, extended: bool = False) -> None:
+        import can
+
+        if self.bus is None:
+            raise DeviceIOError(f"CAN {self.channel} is not open")
+        try:
+            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended),
+                          timeout=0.05)
+        except (can.CanError, OSError, ValueError) as e:
+            raise DeviceIOError(f"CAN {self.channel}: send failed: {e}") from e
+        self.frames_sent += 1
+        self.bytes_sent += len(data)
+
+    def close(self) -> None:
+        b, self.bus = self.bus, None
+        if b is not None:
+            try:
+                b.shutdown()
+            except Exception:
+                pass
+
+
+# ---------------------------------------------------------------- link budget
+def can_frame_bits(dlc: int, extended: bool = False) -> int:
+    """Worst-case bits on the wire of one CAN 2.0 data frame (bit stuffing included, IFS included)."""
+    stuffable = (54 if extended else 34) + 8 * dlc  # SOF .. CRC
+    fixed = stuffable + 13  # CRC delimiter, ACK slot+delim, EOF 7, IFS 3
+    return fixed + (stuffable - 1) // 4
+
+
+@dataclass(frozen=True)
+class Budget:
+    kind: str
+    channels: int
+    rate_hz: float
+    link_bps: int
+    units_per_frame: int  # bytes (serial) or bits (CAN) per command frame
+    utilisation: float  # fraction of the link used
+
+    @property
+    def fits(self) -> bool:
+        return self.utilisation <= 1.0
+
+    def line(self) -> str:
+        unit = "bits" if self.kind in ("odrive", "cubemars", "dbc") else "bytes"
+        return (f"{self.kind}: {self.channels} ch at {self.rate_hz:g} Hz = {self.units_per_frame} {unit}/frame "
+                f"-> {100 * self.utilisation:.0f}% of {self.link_bps} bit/s")
+
+
+def link_budget(kind: str, frame_units: int, channels: int, rate_hz: float, link_bps: int) -> Budget:
+    if kind in ("odrive", "cubemars", "dbc"):
+        bits_per_s = frame_units * rate_hz
+    else:
+        bits_per_s = frame_units * 10 * rate_hz  # 8N1
+    return Budget(kind, channels, rate_hz, link_bps, frame_units, bits_per_s / link_bps)
+
+
+# -------------------------------------------------------------------- drivers
+class Driver:
+    """Base: encode commands for one rig kind onto its link."""
+
+    kind = "?"
+
+    def __init__(self, cfg, config_dir: str | Path | None = None) -> None:
+        self.cfg = cfg
+        self.channels = list(cfg.channels)
+        self.index = np.array([c.index for c in self.channels], dtype=np.int64)
+        self.baudrate = int(cfg.baudrate or DEFAULT_BAUD[cfg.kind])
+        self.link = self._make_link()
+
+    def _make_link(self):
+        return SerialLink(self.cfg.port, self.baudrate)
+
+    # lifecycle
+    def open(self) -> None:
+        self.link.open()
+
+    def close(self) -> None:
+        self.link.close()
+
+    def enable(self) -> None:
+        """Bring the actuators into the commandable state (start, reconnect, e-stop cleared)."""
+
+    def safe_off(self) -> None:
+        """Put the actuators in their safe state (stop, e-stop): torque off / idle / no pulses."""
+
+    def send(self, commands: np.ndarray) -> None:
+        self.link.write(self.encode(commands))
+
+    def encode(self, commands: np.ndarray) -> bytes:
+        raise NotImplementedError
+
+    def budget(self, rate_hz: float | None = None) -> Budget:
+        """How much of the link one command frame per tick uses (worst case: commands at max)."""
+        hi = np.array([c.max for c in self.channels])
+        frame = self.encode(hi)
+        return link_budget(self.kind, len(frame), len(self.channels), rate_hz or self.cfg.rate_hz, self.baudrate)
+
+
+class MaestroDriver(Driver):
+    kind = "maestro"
+
+    def encode(self, commands):
+        q = maestro.us_to_quarter(commands)
+        return maestro.encode_targets(self.cfg.protocol or "compact", self.index, q, self.cfg.device_number)
+
+    def open(self):
+        super().open()
+        if (self.cfg.protocol or "compact") == "pololu":
+            self.link.write(bytes([maestro.POLOLU_START]))  # lets a UART in auto-baud mode lock on
+
+    def safe_off(self):
+        zeros = np.zeros(len(self.channels), dtype=np.int64)
+        self.link.write(maestro.encode_targets(self.cfg.protocol or "compact", self.index, zeros,
+                                               self.cfg.device_number))
+
+
+class Ssc32Driver(Driver):
+    kind = "ssc32"
+
+    def encode(self, commands):
+        t = self.cfg.group_time_ms or max(1, int(round(1000.0 / self.cfg.rate_hz)))
+        return ssc32.group_move(self.index, np.rint(commands).astype(np.int64), t)
+
+    def safe_off(self):
+        self.link.write(ssc32.servos_off(self.index))
+
+
+class DynamixelDriver(Driver):
+    kind = "dynamixel"
+
+    def _counts(self, commands) -> np.ndarray:
+        per_unit = {"deg": 1 / 360.0, "rad": 1 / (2 * math.pi), "turns": 1.0}
+        turns = np.array([v * per_unit[c.unit] for v, c in zip(commands, self.channels, strict=True)])
+        return np.rint(turns * self.cfg.counts_per_turn).astype(np.int64)
+
+    def encode(self, commands):
+        counts = self._counts(commands)
+        return dynamixel.sync_goal_positions(dict(zip(self.index.tolist(), counts.tolist(), strict=True)),
+                                             self.cfg.goal_address)
+
+    def enable(self):
+        self.link.write(dynamixel.sync_torque(self.index.tolist(), True, self.cfg.torque_address))
+
+    def safe_off(self):
+        self.link.write(dynamixel.sync_torque(self.index.tolist(), False, self.cfg.torque_address))
+
+
+class _CanDriver(Driver):
+    frame_dlc = 8
+
+    def _make_link(self):
+        return CanLink(self.cfg.port, self.cfg.interface or "socketcan", self.baudrate)
+
+    def frames(self, commands) -> list[tuple[int, bytes, bool]]:
+        raise NotImplementedError
+
+    def send(self, commands):
+        for fid, data, ext in self.frames(commands):
+            self.link.write(fid, data, ext)
+
+    def encode(self, commands):  # for budget(): total bits of one tick's frames
+        raise NotImplementedError
+
+    def budget(self, rate_hz=None):
+        hi = np.array([c.max for c in self.channels])
+        bits = sum(can_frame_bits(len(d), ext) for _, d, ext in self.frames(hi))
+        return link_budget(self.kind, bits, len(self.channels), rate_hz or self.cfg.rate_hz, self.baudrate)
+
+
+class OdriveDriver(_CanDriver):
+    kind = "odrive"
+
+    def frames(self, commands):
+        return [(odrive.arbitration_id(int(i), odrive.SET_INPUT_POS), odrive.set_input_pos(float(v)), False)
+                for i, v in zip(self.index, commands, strict=True)]
+
+    def _state(self, state):
+        for i in self.index:
+            self.link.write(odrive.arbitration_id(int(i), odrive.SET_AXIS_STATE), odrive.set_axis_state(state))
+
+    def enable(self):
+        self._state(odrive.AXIS_STATE_CLOSED_LOOP)
+
+    def safe_off(self):
+        self._state(odrive.AXIS_STATE_IDLE)
+
+
+class CubemarsDriver(_CanDriver):
+    kind = "cubemars"
+
+    def __init__(self, cfg, config_dir=None):
+        super().__init__(cfg, config_dir)
+        self.ranges = cubemars.MitRanges(*cfg.mit_ranges)
+
+    def frames(self, commands):
+        return [(int(i), cubemars.pack_command(float(v), 0.0, self.cfg.mit_kp, self.cfg.mit_kd, 0.0, self.ranges),
+                 False) for i, v in zip(self.index, commands, strict=True)]
+
+    def enable(self):
+        for i in self.index:
+            self.link.write(int(i), cubemars.ENTER_MOTOR_MODE)
+
+    def safe_off(self):
+        for i in self.index:
+            self.link.write(int(i), cubemars.EXIT_MOTOR_MODE)
+
+
+class DbcDriver(_CanDriver):
+    kind = "dbc"
+
+    def __init__(self, cfg, config_dir=None):
+        super().__init__(cfg, config_dir)
+        from mocapd.drivers.outputs.dbc import DbcEncoder
+
+        p = Path(cfg.dbc).expanduser()
+        if not p.is_absolute() and config_dir is not None:
+            p = Path(config_dir) / p
+        self.encoder = DbcEncoder(p, cfg.message, [c.signal for c in self.channels], cfg.static_signals)
+
+    def frames(self, commands):
+        return [(self.encoder.frame_id, self.encoder.encode(commands), self.encoder.is_extended_id)]
+
+
+DRIVERS: dict[str, type[Driver]] = {
+    "maestro": MaestroDriver, "ssc32": Ssc32Driver, "dynamixel": DynamixelDriver,
+    "odrive": OdriveDriver, "cubemars": CubemarsDriver, "dbc": DbcDriver,
+}
+
+
+def make_driver(cfg, config_dir: str | Path | None = None) -> Driver:
+    try:
+        cls = DRIVERS[cfg.kind]
+    except KeyError as e:
+        raise ConfigError(f"{cfg.kind!r} is not a hardware output") from e
+    return cls(cfg, config_dir)
+
+
+def budget_table(kinds: Sequence[str] = tuple(DRIVERS), channels: int = 24, rate_hz: float = 100.0) -> list[Budget]:
+    """The byte/bit budget of a ``channels``-channel rig per kind at its default link speed."""
+    from mocapd.daemon.config import ChannelConfig, OutputConfig
+
+    out = []
+    for kind in kinds:
+        unit = {"maestro": "us", "ssc32": "us", "odrive": "turns", "cubemars": "rad"}.get(kind, "deg")
+        hi = {"us": 2500.0, "turns": 10.0, "rad": 12.0, "deg": 359.0}[unit]
+        chans = [ChannelConfig(name=f"c{i}", index=i + 1, joint="l_elbow", unit=unit, neutral=hi / 2, min=0.0,
+                               max=hi, max_speed=1.0) for i in range(channels)]
+        if kind == "dbc":
+            continue
+        cfg = OutputConfig(kind=kind, port="loop://", channels=chans, rate_hz=rate_hz)
+        out.append(make_driver(cfg).budget())
+    return out

@@ -1,0 +1,225 @@
+"""The one safety layer between retargeted commands and any motor.
+
+Every hardware sink (serial servos, CAN actuators, DBC outputs) builds a
+:class:`SafetyLayer` from its channels and sends only what :meth:`SafetyLayer.step`
+returns; no config key turns any of this off (the keys only tune it, within
+bounds the schema enforces). What it guarantees, per channel and per tick:
+
+- **no NaN/inf on the wire**: a pose with any non-finite command is rejected
+  whole (counted) and does not feed the watchdog; outputs are finite always;
+- **limits**: every output lies in [min, max];
+- **slew**: |out(t) - out(t_prev)| <= max_speed * min(t - t_prev, max_dt),
+  also across state changes (loss, e-stop clear);
+- **tracking loss** (a pose says ``tracking == "lost"``) and **watchdog** (no
+  fresh pose for ``watchdog_s``): hold the current output for ``hold_s``, then
+  ease to neutral at ``ease_fraction * max_speed``; when tracking returns from
+  neutral, a recovery ramp blends back to the target over ``ramp_s``;
+- **emergency stop**: an :class:`EstopLatch` (lock-free, safe to trip from a
+  signal handler) latches until cleared; while tripped ``step`` returns None
+  and the sink puts the hardware in its safe-off state (torque off, idle, no
+  pulses). After a clear, output resumes from the last command sent, ramped;
+- **start-up ramp**: output starts at neutral and blends to the target over
+  ``ramp_s`` (also after a reconnect, since the device may have rebooted).
+
+:func:`check_wire` is the last guard right before encoding: it raises
+:class:`~mocapd.daemon.errors.SafetyError` on anything outside the limits.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mocapd.daemon.errors import SafetyError
+
+STATES = ("ramp", "tracking", "hold", "neutral", "estop")
+
+
+class EstopLatch:
+    """Emergency-stop latch shared by all sinks of a daemon.
+
+    ``trip()`` only assigns attributes (no locks), so it is safe from a signal
+    handler; readers poll ``tripped`` every tick. ``clear()`` bumps
+    ``generation`` so sinks see that a stop happened even if it was cleared
+    between two of their ticks.
+    """
+
+    def __init__(self) -> None:
+        self._tripped = False
+        self.generation = 0
+        self.trips = 0
+        self.reason = ""
+
+    @property
+    def tripped(self) -> bool:
+        return self._tripped
+
+    def trip(self, reason: str = "estop") -> None:
+        self.reason = reason
+        if not self._tripped:
+            self.trips += 1
+            self.generation += 1
+        self._tripped = True
+
+    def clear(self) -> None:
+        self._tripped = False
+        self.reason = ""
+
+
+def check_wire(values: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Last guard before the wire: finite and within [lo, hi], else SafetyError."""
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape != lo.shape or not np.isfinite(v).all() or (v < lo).any() or (v > hi).any():
+        raise SafetyError(f"refused to send unsafe command {v!r} (limits {lo!r}..{hi!r})")
+    return v
+
+
+class SafetyLayer:
+    """Per-channel limits, slew, loss/watchdog policy, e-stop and ramps.
+
+    neutral, lo, hi, max_speed: (C,) arrays in command units (and units/s).
+    Times are seconds on any monotonic clock, passed in by the caller, so the
+    layer is deterministic under test.
+    """
+
+    def __init__(
+        self,
+        neutral,
+        lo,
+        hi,
+        max_speed,
+        *,
+        hold_s: float = 0.5,
+        watchdog_s: float = 0.3,
+        ramp_s: float = 2.0,
+        ease_fraction: float = 0.25,
+        max_dt: float = 0.1,
+        latch: EstopLatch | None = None,
+    ) -> None:
+        self.neutral = np.array(neutral, dtype=np.float64)
+        self.lo = np.array(lo, dtype=np.float64)
+        self.hi = np.array(hi, dtype=np.float64)
+        self.max_speed = np.array(max_speed, dtype=np.float64)
+        n = self.neutral.shape
+        if not (self.lo.shape == self.hi.shape == self.max_speed.shape == n) or len(n) != 1:
+            raise ValueError("neutral, lo, hi, max_speed must be (C,) arrays of one length")
+        arrs = (self.neutral, self.lo, self.hi, self.max_speed)
+        if not all(np.isfinite(a).all() for a in arrs):
+            raise ValueError("safety limits must be finite")
+        if (self.lo >= self.hi).any() or (self.neutral < self.lo).any() or (self.neutral > self.hi).any():
+            raise ValueError("need lo < hi and neutral within [lo, hi]")
+        if (self.max_speed <= 0).any():
+            raise ValueError("max_speed must be > 0")
+        # bounds the schema also enforces; repeated here so code cannot pass worse ones
+        self.hold_s = float(np.clip(hold_s, 0.0, 10.0))
+        self.watchdog_s = float(np.clip(watchdog_s, 1e-3, 2.0))
+        self.ramp_s = float(np.clip(ramp_s, 0.1, 30.0))
+        self.ease_fraction = float(np.clip(ease_fraction, 1e-3, 1.0))
+        self.max_dt = float(np.clip(max_dt, 1e-3, 0.5))
+        self.latch = latch if latch is not None else EstopLatch()
+        self.rejected = 0  # poses refused for non-finite commands
+        self.accepted = 0
+        self.reset(None)
+
+    # ------------------------------------------------------------------ state
+    def reset(self, t: float | None, start_from=None) -> None:
+        """Start as at power-up: output at ``start_from`` (default neutral), ramp to the target."""
+        src = self.neutral if start_from is None else np.asarray(start_from, dtype=np.float64)
+        if src.shape != self.neutral.shape or not np.isfinite(src).all():
+            src = self.neutral
+        self.output = np.clip(src, self.lo, self.hi).copy()
+        self.state = "ramp"
+        self._t_prev = t
+        self._ramp_t0 = t
+        self._ramp_from = self.output.copy()
+        self._target: np.ndarray | None = None
+        self._t_target = -np.inf
+        self._target_lost = True
+        self._loss_start: float | None = None
+        self._estop_gen = self.latch.generation
+
+    def update(self, commands, tracking: str, t: float) -> bool:
+        """Offer a fresh pose's raw commands (C,). Returns False if rejected (non-finite)."""
+        c = np.asarray(commands, dtype=np.float64)
+        if c.shape != self.neutral.shape or not np.isfinite(c).all() or not np.isfinite(t):
+            self.rejected += 1
+            return False
+        self.accepted += 1
+        self._target = np.clip(c, self.lo, self.hi)
+        self._t_target = float(t)
+        self._target_lost = tracking == "lost"
+        return True
+
+    def step(self, t: float) -> np.ndarray | None:
+        """The command to send at time t (C,), or None while the e-stop is latched."""
+        t = float(t)
+        if self._t_prev is None:
+            self._t_prev = t
+            self._ramp_t0 = t
+        dt = min(max(t - self._t_prev, 0.0), self.max_dt)
+        self._t_prev = max(t, self._t_prev)
+
+        if self.latch.tripped:
+            self.state = "estop"
+            return None
+        if self.state == "estop" or self.latch.generation != self._estop_gen:
+            # cleared (possibly between two ticks): resume from the last command, ramped
+            self._estop_gen = self.latch.generation
+            self._start_ramp(t)
+            self._loss_start = None
+
+        fresh = (
+            self._target is not None
+            and not self._target_lost
+            and (t - self._t_target) <= self.watchdog_s
+        )
+        speed = self.max_speed
+        if fresh:
+            if self.state == "neutral":
+                self._start_ramp(t)  # tracking back after easing away: blend in again
+            self._loss_start = None
+            goal = self._target
+            in_ramp = self._ramp_t0 is not None and t - self._ramp_t0 < self.ramp_s
+            self.state = "ramp" if in_ramp else "tracking"
+        else:
+            if self._loss_start is None:
+                self._loss_start = t
+            if t - self._loss_start < self.hold_s:
+                goal = self.output
+                self.state = "hold"
+            else:
+                goal = self.neutral
+                speed = self.max_speed * self.ease_fraction
+                self.state = "neutral"
+
+        if self._ramp_t0 is not None and self.state in ("ramp", "tracking"):
+            a = (t - self._ramp_t0) / self.ramp_s
+            if a < 1.0:
+                goal = self._ramp_from + max(a, 0.0) * (goal - self._ramp_from)
+        goal = np.clip(goal, self.lo, self.hi)
+        lim = speed * dt
+        out = self.output + np.clip(goal - self.output, -lim, lim)
+        out = np.clip(out, self.lo, self.hi)
+        if not np.isfinite(out).all():  # cannot happen with finite inputs; never let it out
+            out = np.where(np.isfinite(out), out, self.output)
+        self.output = out
+        return out.copy()
+
+    def _start_ramp(self, t: float) -> None:
+        self._ramp_t0 = t
+        self._ramp_from = self.output.copy()
+        self.state = "ramp"
+
+    def at_neutral(self, tol: float = 1e-9) -> bool:
+        return bool(np.all(np.abs(self.output - self.neutral) <= tol))
+
+    def ease_to_neutral(self, t: float) -> np.ndarray:
+        """One slew-limited step towards neutral at full max_speed (used by a clean stop)."""
+        dt = min(max(t - (self._t_prev if self._t_prev is not None else t), 0.0), self.max_dt)
+        self._t_prev = t
+        lim = self.max_speed * dt
+        self.output = np.clip(self.output + np.clip(self.neutral - self.output, -lim, lim), self.lo, self.hi)
+        return self.output.copy()
+
+    def stats(self) -> dict:
+        return {"state": self.state, "rejected_nonfinite": self.rejected, "accepted": self.accepted,
+                "estop": self.latch.tripped}

@@ -1,0 +1,24 @@
+"""Lynxmotion SSC-32 / SSC-32U ASCII group moves.
+
+``#<ch>P<pulse_us>[S<speed>]...[T<time_ms>]\\r``: one T at the end of a line
+makes all servos of the line arrive together. Source: SSC-32U user guide.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+
+def group_move(channels: Sequence[int], pulses_us: Sequence[int], time_ms: int | None = None) -> bytes:
+    parts = []
+    for ch, p in sorted(zip(channels, pulses_us, strict=True)):
+        if not 0 <= int(ch) <= 31:
+            raise ValueError(f"SSC-32 channel {ch} out of 0..31")
+        parts.append(f"#{int(ch)}P{int(p)}")
+    line = "".join(parts) + (f"T{int(time_ms)}" if time_ms else "") + "\r"
+    return line.encode("ascii")
+
+
+def servos_off(channels: Sequence[int]) -> bytes:
+    """Stop the pulses of the given channels (P0 = servo off on SSC-32U firmware)."""
+    return ("".join(f"#{int(ch)}P0" for ch in sorted(channels)) + "\r").encode("ascii")

@@ -1,0 +1,69 @@
+"""Helpers for the outputs tests: SMPL-like rest joints, an own FK, BodyPose builders, channel configs."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mocapd.fitting.types import SMPL_PARENTS, BodyPose
+
+# SMPL-like rest joints (metres, y up, facing +z, person's left = +x); values of our own, rounded
+REST_J = np.array([
+    [0.00, 0.00, 0.00], [0.06, -0.09, -0.01], [-0.06, -0.09, -0.01], [0.00, 0.11, -0.02],
+    [0.10, -0.47, 0.00], [-0.10, -0.47, 0.00], [0.00, 0.25, 0.01], [0.09, -0.87, -0.04],
+    [-0.09, -0.87, -0.04], [0.00, 0.31, 0.03], [0.11, -0.93, 0.08], [-0.11, -0.93, 0.08],
+    [0.00, 0.52, -0.01], [0.08, 0.43, -0.01], [-0.08, 0.43, -0.01], [0.00, 0.59, 0.04],
+    [0.18, 0.46, -0.02], [-0.18, 0.46, -0.02], [0.43, 0.45, -0.04], [-0.43, 0.45, -0.04],
+    [0.68, 0.46, -0.04], [-0.68, 0.46, -0.04], [0.76, 0.45, -0.05], [-0.76, 0.45, -0.05],
+])  # fmt: skip
+
+
+def fk(pose_aa, rest=REST_J, trans=(0, 0, 0), scale=1.0):
+    """Own forward kinematics with SciPy: posed joints (24, 3) = scale * model joints + trans."""
+    R = Rotation.from_rotvec(np.asarray(pose_aa).reshape(24, 3)).as_matrix()
+    G = np.zeros((24, 3, 3))
+    J = np.zeros((24, 3))
+    for i in range(24):
+        p = SMPL_PARENTS[i]
+        if p < 0:
+            G[i], J[i] = R[i], rest[i]
+        else:
+            G[i] = G[p] @ R[i]
+            J[i] = J[p] + G[p] @ (rest[i] - rest[p])
+    return scale * J + np.asarray(trans)
+
+
+def make_pose(pose_aa=None, trans=(0.0, 0.9, 0.0), scale=1.0, tracking="tracking", t_ns=0, seq=0,
+              frame="world"):
+    aa = np.zeros((24, 3)) if pose_aa is None else np.asarray(pose_aa, dtype=np.float64).reshape(24, 3)
+    with np.errstate(all="ignore"):
+        joints = fk(np.nan_to_num(aa), trans=trans, scale=scale) if np.isfinite(aa).all() else np.full((24, 3), np.nan)
+    kp = np.zeros((26, 3))
+    kp[:24] = joints[[15, 16, 17, 16, 17, 16, 17, 18, 19, 20, 21, 1, 2, 4, 5, 7, 8, 15, 12, 0, 10, 11, 10, 11]]
+    return BodyPose(timestamp_ns=t_ns, pose_aa=aa, betas=np.zeros(10), trans_m=np.asarray(trans, float),
+                    scale=scale, joints_m=joints, keypoints_m=kp, tracking=tracking, frame=frame, seq=seq)
+
+
+def random_pose_aa(rng, amp=0.8):
+    return rng.normal(scale=amp / 2, size=(24, 3))
+
+
+def channels(kind="maestro", n=4):
+    """A small rig's channels of the right unit for ``kind``."""
+    from mocapd.daemon.config import ChannelConfig
+
+    joints = ["l_elbow", "r_elbow", "l_shoulder", "r_shoulder", "l_knee", "r_knee", "neck", "head",
+              "l_hip", "r_hip", "spine1", "spine2"]
+    angles = ["euler_y", "euler_y", "swing_z", "twist", "euler_x", "axis", "euler_z", "euler_x"]
+    unit = {"maestro": "us", "ssc32": "us", "dynamixel": "deg", "odrive": "turns", "cubemars": "rad",
+            "dbc": "deg"}[kind]
+    lim = {"us": (1000.0, 2000.0, 1500.0, 800.0), "deg": (90.0, 270.0, 180.0, 120.0),
+           "turns": (-0.25, 0.25, 0.0, 0.5), "rad": (-1.5, 1.5, 0.0, 3.0)}[unit]
+    lo, hi, neutral, speed = lim
+    out = []
+    for i in range(n):
+        out.append(ChannelConfig(name=f"ch{i}", index=i + 1, joint=joints[i % len(joints)], angle=angles[i % 8],
+                                 axis=(0.0, 1.0, 0.0) if i % 8 in (3, 5) else (1.0, 0.0, 0.0),
+                                 unit=unit, sign=-1 if i % 3 == 2 else 1, offset=neutral, neutral=neutral,
+                                 min=lo, max=hi, max_speed=speed, signal=f"S{i}" if kind == "dbc" else None))
+    return out

@@ -1,0 +1,83 @@
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mocapd.daemon.config import ChannelConfig
+from mocapd.drivers.outputs.retarget import NATURAL_GAIN, Retargeter
+from mocapd.fitting.types import SMPL_JOINTS
+
+
+def ch(**kw):
+    base = dict(name="c", index=0, joint="l_elbow", unit="deg", neutral=0.0, min=-180.0, max=180.0, max_speed=90.0)
+    base.update(kw)
+    return ChannelConfig(**base)
+
+
+def pose_with(joint, aa):
+    p = np.zeros((24, 3))
+    p[SMPL_JOINTS.index(joint)] = aa
+    return p
+
+
+@pytest.mark.parametrize("order", ["xyz", "zyx", "yxz", "xzy"])
+def test_euler_matches_scipy(order):
+    rng = np.random.default_rng(1)
+    chans = [ch(name=a, angle=f"euler_{a}", euler_order=order, unit="rad") for a in "xyz"]
+    rt = Retargeter(chans)
+    for _ in range(20):
+        aa = rng.normal(scale=0.6, size=3)
+        want = Rotation.from_rotvec(aa).as_euler(order.upper())  # intrinsic
+        got = rt.angles(pose_with("l_elbow", aa))
+        np.testing.assert_allclose(got, [want[order.index(a)] for a in "xyz"], atol=1e-9)
+
+
+def test_units_gain_sign_offset():
+    aa = pose_with("r_knee", [0.5, 0, 0])
+    chans = [
+        ch(joint="r_knee", angle="euler_x", unit="deg"),
+        ch(joint="r_knee", angle="euler_x", unit="rad", min=-3, max=3),
+        ch(joint="r_knee", angle="euler_x", unit="turns", min=-1, max=1),
+        ch(joint="r_knee", angle="euler_x", unit="us", offset=1500, neutral=1500, min=500, max=2500),
+        ch(joint="r_knee", angle="euler_x", unit="deg", sign=-1, gain=2.0, offset=10.0),
+    ]
+    got = Retargeter(chans).commands(aa)
+    np.testing.assert_allclose(got, [math.degrees(0.5), 0.5, 0.5 / (2 * math.pi),
+                                     1500 + 0.5 * 2000 / math.pi, 10.0 - 2 * 0.5], atol=1e-9)
+    assert NATURAL_GAIN["us"] * math.pi == pytest.approx(2000)
+
+
+def test_swing_twist_and_axis():
+    # R = swing(about z, 0.4) @ twist(about x, 0.7): twist_x = 0.7, swing_z = 0.4, swing_x = 0
+    R = Rotation.from_rotvec([0, 0, 0.4]) * Rotation.from_rotvec([0.7, 0, 0])
+    p = pose_with("l_shoulder", R.as_rotvec())
+    chans = [ch(joint="l_shoulder", angle="twist", axis=(1, 0, 0), unit="rad", min=-4, max=4),
+             ch(joint="l_shoulder", angle="swing_z", axis=(1, 0, 0), unit="rad", min=-4, max=4),
+             ch(joint="l_shoulder", angle="swing_x", axis=(1, 0, 0), unit="rad", min=-4, max=4),
+             ch(joint="l_shoulder", angle="axis", axis=(0, 0, 2), unit="rad", min=-4, max=4)]
+    got = Retargeter(chans).angles(p)
+    np.testing.assert_allclose(got[:3], [0.7, 0.4, 0.0], atol=1e-9)
+    assert got[3] == pytest.approx(R.as_rotvec()[2])
+
+
+def test_nonfinite_pose_gives_nan_commands_only_for_that_joint():
+    chans = [ch(joint="l_elbow", angle="euler_y"), ch(joint="r_elbow", angle="twist"), ch(joint="head", angle="axis")]
+    p = np.zeros((24, 3))
+    p[SMPL_JOINTS.index("l_elbow")] = [np.nan, 0, 0]
+    p[SMPL_JOINTS.index("r_elbow")] = [np.inf, 0, 0]
+    c = Retargeter(chans).commands(p)
+    assert np.isnan(c[0]) and np.isnan(c[1]) and c[2] == 0.0
+
+
+def test_config_rejects_bad_channels():
+    with pytest.raises(ValueError, match="neutral"):
+        ch(neutral=500.0)
+    with pytest.raises(ValueError, match="min"):
+        ch(min=10.0, max=0.0, neutral=5.0)
+    with pytest.raises(ValueError, match="SMPL joint"):
+        ch(joint="l_elbw")
+    with pytest.raises(ValueError):
+        ch(max_speed=0.0)
+    with pytest.raises(ValueError, match="finite"):
+        ch(max=float("inf"))

@@ -1,0 +1,204 @@
+"""The safety layer under random and adversarial input (hypothesis)."""
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mocapd.daemon.errors import SafetyError
+from mocapd.drivers.outputs.safety import EstopLatch, SafetyLayer, check_wire
+
+NEUTRAL = np.array([1500.0, 0.0, 10.0])
+LO = np.array([1000.0, -1.0, 0.0])
+HI = np.array([2000.0, 1.0, 20.0])
+SPEED = np.array([800.0, 2.0, 5.0])
+EPS = 1e-9
+
+
+def layer(**kw):
+    args = dict(hold_s=0.5, watchdog_s=0.3, ramp_s=1.0, ease_fraction=0.25, max_dt=0.05)
+    args.update(kw)
+    return SafetyLayer(NEUTRAL, LO, HI, SPEED, **args)
+
+
+adversarial = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.floats(-1e12, 1e12),
+    st.sampled_from([np.nan, np.inf, -np.inf, 1e308, -1e308, 0.0, 1500.0, 2000.0, 1000.0]),
+)
+event = st.one_of(
+    st.tuples(st.just("pose"), st.lists(adversarial, min_size=3, max_size=3),
+              st.sampled_from(["tracking", "lost", "reacquired"])),
+    st.tuples(st.just("silence"), st.none(), st.none()),
+    st.tuples(st.just("estop"), st.none(), st.none()),
+    st.tuples(st.just("clear"), st.none(), st.none()),
+)
+steps = st.lists(st.tuples(st.floats(0.0, 0.3), event), min_size=1, max_size=200)
+
+
+def run_and_check(s: SafetyLayer, seq, t0=0.0):
+    t = t0
+    last = NEUTRAL.copy()  # the hardware starts at neutral
+    outs = []
+    for dt, (kind, cmds, tracking) in seq:
+        t += dt
+        if kind == "pose":
+            s.update(np.array(cmds), tracking, t)
+        elif kind == "estop":
+            s.latch.trip("test")
+        elif kind == "clear":
+            s.latch.clear()
+        out = s.step(t)
+        if out is None:
+            assert s.latch.tripped
+            outs.append(None)
+            continue
+        assert np.isfinite(out).all(), out
+        assert (out >= LO - EPS).all() and (out <= HI + EPS).all(), out
+        assert (np.abs(out - last) <= SPEED * min(dt, s.max_dt) + 1e-6).all(), (out, last, dt)
+        last = out
+        outs.append(out)
+    return outs
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(steps)
+def test_every_command_within_limits_and_slew(seq):
+    run_and_check(layer(), seq)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.001, 0.05), st.booleans()), min_size=10, max_size=300),
+       st.lists(st.floats(-1e6, 1e6), min_size=3, max_size=3))
+def test_flapping_tracking(flaps, target):
+    seq = [(dt, ("pose", target, "tracking" if ok else "lost")) for dt, ok in flaps]
+    run_and_check(layer(), seq)
+
+
+def test_nan_pose_is_rejected_and_does_not_feed_watchdog():
+    s = layer(ramp_s=0.1)
+    t = 0.0
+    for _ in range(300):  # track a target for 3 s
+        t += 0.01
+        s.update([1900.0, 0.9, 19.0], "tracking", t)
+        s.step(t)
+    assert s.state == "tracking"
+    held = s.output.copy()
+    for _ in range(40):  # only NaN poses now: watchdog fires after 0.3 s, then hold
+        t += 0.01
+        assert not s.update([np.nan, 0.0, 0.0], "tracking", t)
+        out = s.step(t)
+    assert s.rejected == 40 and s.state == "hold"
+    np.testing.assert_array_equal(out, held)
+
+
+def test_loss_holds_then_eases_to_neutral_at_limited_speed():
+    s = layer(ramp_s=0.1, hold_s=0.5, ease_fraction=0.25)
+    t = 0.0
+    for _ in range(200):
+        t += 0.01
+        s.update([1900.0, 0.9, 19.0], "tracking", t)
+        s.step(t)
+    np.testing.assert_allclose(s.output, [1900.0, 0.9, 19.0])
+    t_loss = t + 0.01
+    prev = s.output.copy()
+    seen_hold = seen_ease = False
+    while t < t_loss + 10.0:
+        t += 0.01
+        s.update([1900.0, 0.9, 19.0], "lost", t)
+        out = s.step(t)
+        if abs(t - t_loss - 0.5) < 0.015:
+            pass  # the tick at the boundary may be either
+        elif t - t_loss < 0.5:
+            assert s.state == "hold"
+            np.testing.assert_array_equal(out, prev)
+            seen_hold = True
+        else:
+            assert s.state == "neutral"
+            assert (np.abs(out - prev) <= 0.25 * SPEED * 0.01 + 1e-9).all()
+            seen_ease = True
+        prev = out
+    assert seen_hold and seen_ease
+    np.testing.assert_allclose(s.output, NEUTRAL)
+
+
+def test_watchdog_without_any_pose_goes_neutral():
+    s = layer(ramp_s=0.1)
+    t = 0.0
+    for _ in range(100):
+        t += 0.01
+        s.update([2000.0, 1.0, 20.0], "tracking", t)
+        s.step(t)
+    for _ in range(1000):  # 10 s of silence
+        t += 0.01
+        s.step(t)
+    np.testing.assert_allclose(s.output, NEUTRAL)
+
+
+def test_startup_ramp_from_neutral():
+    s = layer(ramp_s=1.0)
+    t, outs = 0.0, []
+    for _ in range(300):
+        t += 0.01
+        s.update([2000.0, 1.0, 20.0], "tracking", t)
+        outs.append(s.step(t))
+    outs = np.array(outs)
+    assert np.abs(outs[0] - NEUTRAL).max() <= SPEED.max() * 0.01
+    # halfway through the ramp: at most half way to the target
+    assert (outs[49] - NEUTRAL <= 0.5 * (np.array([2000.0, 1.0, 20.0]) - NEUTRAL) + 1e-6).all()
+    np.testing.assert_allclose(outs[-1], [2000.0, 1.0, 20.0])
+
+
+def test_estop_latches_until_cleared_then_resumes_with_ramp():
+    latch = EstopLatch()
+    s = SafetyLayer(NEUTRAL, LO, HI, SPEED, ramp_s=0.5, latch=latch)
+    t = 0.0
+    for _ in range(100):
+        t += 0.01
+        s.update([1800.0, 0.5, 15.0], "tracking", t)
+        s.step(t)
+    before = s.output.copy()
+    latch.trip("test")
+    for _ in range(50):  # poses keep coming: still stopped
+        t += 0.01
+        s.update([1000.0, -1.0, 0.0], "tracking", t)
+        assert s.step(t) is None
+    assert latch.trips == 1
+    latch.clear()
+    t += 0.01
+    s.update([1000.0, -1.0, 0.0], "tracking", t)
+    out = s.step(t)
+    assert (np.abs(out - before) <= SPEED * 0.01 + 1e-9).all()  # resumes from the last command
+    assert s.state == "ramp"
+
+
+def test_estop_trip_and_clear_between_ticks_is_seen():
+    latch = EstopLatch()
+    s = SafetyLayer(NEUTRAL, LO, HI, SPEED, ramp_s=0.5, latch=latch)
+    s.update([1800.0, 0.5, 15.0], "tracking", 0.0)
+    s.step(0.0)
+    s.update([1800.0, 0.5, 15.0], "tracking", 2.0)
+    s.step(2.0)
+    assert s.state == "tracking"
+    latch.trip()
+    latch.clear()
+    s.update([1800.0, 0.5, 15.0], "tracking", 2.01)
+    s.step(2.01)
+    assert s.state == "ramp"  # the stop restarted the ramp even though it was never seen tripped
+
+
+def test_check_wire_refuses_unsafe():
+    check_wire(NEUTRAL, LO, HI)
+    for bad in ([np.nan, 0, 10], [1500, 2, 10], [1500, 0, -1], [np.inf, 0, 0]):
+        with pytest.raises(SafetyError):
+            check_wire(np.array(bad, float), LO, HI)
+
+
+def test_bad_limits_refused():
+    with pytest.raises(ValueError):
+        SafetyLayer([0.0], [1.0], [0.5], [1.0])
+    with pytest.raises(ValueError):
+        SafetyLayer([0.0], [-1.0], [1.0], [np.inf])
+    # out-of-range tuning is clamped to the safe bounds, never disables anything
+    s = SafetyLayer([0.0], [-1.0], [1.0], [1.0], watchdog_s=1e9, hold_s=1e9, ramp_s=0.0)
+    assert s.watchdog_s <= 2.0 and s.hold_s <= 10.0 and s.ramp_s >= 0.1
