@@ -1,0 +1,262 @@
+"""The service: sd_notify over a fake NOTIFY_SOCKET, signals, reload, refusal of bad configs.
+
+The daemon runs in this process's main thread (signals are real: the test
+sends them to itself from a helper thread) with fake stages.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from daemon_fakes import FakeRig, FakeSink, make_components, wait_until  # noqa: E402
+
+from mocapd.daemon.errors import ConfigError  # noqa: E402
+from mocapd.daemon.notify import Notifier  # noqa: E402
+from mocapd.daemon.service import Service  # noqa: E402
+
+CFG = """
+[daemon]
+status_interval_s = 0.1
+shutdown_timeout_s = 2.0
+
+[[cameras]]
+name = "cam0"
+kind = "fake"
+read_timeout_s = 0.2
+reconnect_max_s = 0.2
+
+[filter]
+lost_after_s = {lost}
+
+[metrics]
+enabled = {metrics}
+port = 0
+
+[preview]
+enabled = false
+"""
+
+
+def write_cfg(path: Path, lost=0.5, metrics="false", extra="") -> Path:
+    path.write_text(CFG.format(lost=lost, metrics=metrics) + extra)
+    return path
+
+
+class NotifyListener:
+    """The test's own datagram socket standing in for systemd's."""
+
+    def __init__(self, addr: str):
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind("\0" + addr[1:] if addr.startswith("@") else addr)
+        self.sock.settimeout(0.1)
+        self.msgs: list[tuple[float, str]] = []
+        self._stop = False
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self):
+        while not self._stop:
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            except OSError:
+                return
+            self.msgs.append((time.monotonic(), data.decode()))
+
+    def lines(self) -> list[str]:
+        return [ln for _, m in self.msgs for ln in m.split("\n")]
+
+    def has(self, line: str) -> bool:
+        return line in self.lines()
+
+    def close(self):
+        self._stop = True
+        self._t.join(1)
+        self.sock.close()
+
+
+def in_thread(fn):
+    t = threading.Thread(target=fn, daemon=True)
+    t.start()
+    return t
+
+
+def kill(sig):
+    os.kill(os.getpid(), sig)
+
+
+def test_notifier_sends_nothing_without_notify_socket():
+    n = Notifier(env={})
+    assert not n.enabled and not n.ready("x") and not n.watchdog() and n.sent == []
+    assert n.watchdog_interval_s is None
+
+
+def test_notifier_abstract_socket_and_watchdog_interval():
+    name = f"@mocapd-test-{os.getpid()}"
+    lis = NotifyListener(name)
+    try:
+        n = Notifier(env={"NOTIFY_SOCKET": name, "WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())})
+        assert n.watchdog_interval_s == 1.0
+        assert n.ready("hello")
+        assert wait_until(lambda: lis.has("READY=1") and lis.has("STATUS=hello"), 2)
+        other = Notifier(env={"NOTIFY_SOCKET": name, "WATCHDOG_USEC": "2000000", "WATCHDOG_PID": "1"})
+        assert other.watchdog_interval_s is None  # the watchdog is some other process's
+    finally:
+        lis.close()
+
+
+def test_daemon_notify_messages_ready_watchdog_status_stopping(tmp_path):
+    sock = str(tmp_path / "notify.sock")
+    lis = NotifyListener(sock)
+    rig = FakeRig(fps=100)
+    rig.unplugged.add("cam0")  # no frames at first: READY must wait
+    notifier = Notifier(env={"NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "100000"})
+    svc = Service(write_cfg(tmp_path / "m.toml"), make_components(rig), notifier)
+    marks = {}
+
+    def script():
+        assert svc.started.wait(5)
+        time.sleep(0.3)
+        marks["plug"] = time.monotonic()
+        rig.unplugged.clear()
+        assert wait_until(lambda: lis.has("READY=1"), 3)
+        time.sleep(0.3)
+        marks["unplug"] = time.monotonic()
+        rig.unplugged.add("cam0")
+        time.sleep(0.5)
+        marks["replug"] = time.monotonic()
+        rig.unplugged.clear()
+        time.sleep(0.4)
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    try:
+        assert svc.run() == 0
+    finally:
+        t.join(5)
+        time.sleep(0.1)
+        lis.close()
+    first_ready = next(ts for ts, m in lis.msgs if "READY=1" in m)
+    assert first_ready > marks["plug"]  # READY only after the first good frame
+    assert not any("WATCHDOG=1" in m for ts, m in lis.msgs if ts < marks["plug"])
+    wd = [ts for ts, m in lis.msgs if "WATCHDOG=1" in m]
+    assert sum(marks["plug"] < ts < marks["unplug"] for ts in wd) >= 3
+    # no pings while no frame arrives (allow one interval for the last frames)
+    assert not any(marks["unplug"] + 0.25 < ts < marks["replug"] for ts in wd)
+    assert any(ts > marks["replug"] for ts in wd)
+    status = [m for _, m in lis.msgs if m.startswith("STATUS=")]
+    assert status and any("poses/s" in m and "tracking" in m for m in status)
+    assert lis.msgs[-1][1].startswith("STOPPING=1")
+
+
+def test_sighup_reloads_a_good_config_and_keeps_the_old_on_a_bad_one(tmp_path, caplog):
+    sock = str(tmp_path / "n.sock")
+    lis = NotifyListener(sock)
+    cfg = write_cfg(tmp_path / "m.toml", lost=0.5)
+    rig = FakeRig(fps=100)
+    sink = FakeSink(queue_len=10000)
+    svc = Service(cfg, make_components(rig, [sink]), Notifier(env={"NOTIFY_SOCKET": sock}))
+    seen = {}
+
+    def script():
+        assert svc.started.wait(5)
+        assert wait_until(lambda: len(sink.received) > 5)
+        write_cfg(cfg, lost=0.25)
+        kill(signal.SIGHUP)
+        assert wait_until(lambda: svc.reloads == 1, 5)
+        seen["lost"] = svc.cfg.filter.lost_after_s
+        assert wait_until(lambda: sum("READY=1" in m for _, m in lis.msgs) >= 2, 5)
+        cfg.write_text(cfg.read_text() + "\n[fitting]\nitres = 3\n")
+        kill(signal.SIGHUP)
+        assert wait_until(lambda: svc.reload_failures == 1, 5)
+        n = svc.pipeline.published
+        seen["still_running"] = wait_until(lambda: svc.pipeline.published > n + 5, 3)
+        seen["lost_after_bad"] = svc.cfg.filter.lost_after_s
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    try:
+        with caplog.at_level("ERROR"):
+            assert svc.run() == 0
+    finally:
+        t.join(5)
+        lis.close()
+    assert seen == {"lost": 0.25, "still_running": True, "lost_after_bad": 0.25}
+    lines = lis.lines()
+    assert lines.index("RELOADING=1") < len(lines) - 1 - lines[::-1].index("READY=1")
+    assert "fitting.itres" in caplog.text and "unknown key" in caplog.text
+
+
+def test_sigusr1_latches_the_estop_and_sigint_stops(tmp_path):
+    rig = FakeRig(fps=100)
+    comp = make_components(rig)
+    svc = Service(write_cfg(tmp_path / "m.toml"), comp, Notifier(env={}))
+    fanouts = []
+    orig = comp.make_fanout
+    comp.make_fanout = lambda s: fanouts.append(orig(s)) or fanouts[-1]
+
+    def script():
+        assert svc.started.wait(5)
+        kill(signal.SIGUSR1)
+        assert wait_until(lambda: fanouts and fanouts[0].estops == [True], 3)
+        kill(signal.SIGINT)
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGUSR1)}
+    t = in_thread(script)
+    assert svc.run() == 0
+    t.join(5)
+    assert svc.estop_latched and not svc.force_exit
+    assert {s: signal.getsignal(s) for s in before} == before  # original handlers restored
+    # a second SIGINT while shutting down forces (handlers only set flags)
+    s2 = Service(None)
+    s2.handle_signal(signal.SIGINT, None)
+    assert s2.should_exit and not s2.force_exit
+    s2.handle_signal(signal.SIGINT, None)
+    assert s2.force_exit
+
+
+def test_metrics_endpoint_and_status_table(tmp_path):
+    from mocapd.daemon.metrics import format_status, scrape
+
+    rig = FakeRig(fps=100)
+    svc = Service(write_cfg(tmp_path / "m.toml", metrics="true"), make_components(rig), Notifier(env={}))
+    out = {}
+
+    def script():
+        assert svc.started.wait(5)
+        assert wait_until(lambda: svc.pipeline.published > 20)
+        time.sleep(0.3)
+        out["m"] = scrape(svc.metrics_server.url)
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    assert svc.run() == 0
+    t.join(5)
+    m = out["m"]
+    assert any(lbl["stage"] == "perception" and v > 0 for lbl, v in m["mocapd_stage_fps"])
+    assert m["mocapd_e2e_latency_seconds_count"][0][1] > 20
+    assert m["mocapd_tracking_ratio"][0][1] > 0.5
+    table = format_status(m)
+    assert "perception" in table and "e2e" in table and "tracking: tracking" in table
+    assert "camera cam0: up" in table
+
+
+def test_invalid_config_is_refused_at_start_naming_the_key(tmp_path):
+    bad = write_cfg(tmp_path / "bad.toml", extra="\n[model]\nmin_presense = 0.4\n")
+    with pytest.raises(ConfigError, match="model.min_presense"):
+        Service(bad, make_components(FakeRig())).startup()
+    r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "run", "--config", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert "model.min_presense" in r.stderr and "unknown key" in r.stderr and f"{bad}:" in r.stderr
