@@ -1,0 +1,364 @@
+"""Camera intrinsics from checkerboard or ChArUco views (images or a video).
+
+Detection runs on a downscaled copy (long side ≤ ``detect_max_side``) and the
+checkerboard corners are then refined with ``cornerSubPix`` at full
+resolution, so a 1920-pixel image costs a fraction of a second. Calibration is
+OpenCV's ``calibrateCamera``; views whose own RMS reprojection error is far
+above the others (a mis-ordered or mis-detected board) are dropped and the
+calibration is run again.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.daemon.errors import MocapError
+
+log = logging.getLogger(__name__)
+
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
+VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v"}
+_SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+
+
+class CalibrationError(MocapError):
+    """Calibration input is unusable (no board found, too few views, ...)."""
+
+
+# ------------------------------------------------------------------ the board
+@dataclass(frozen=True)
+class Board:
+    """A calibration target.
+
+    kind: ``"checkerboard"`` or ``"charuco"``.
+    corners: inner corners (columns, rows), OpenCV's ``patternSize``; a ChArUco
+        board has one more square than inner corners each way.
+    square_m: side of one square, metres.
+    marker_m: ChArUco marker side, metres (default 0.75 of the square).
+    dictionary: ChArUco ArUco dictionary name (``DICT_4X4_50``, ...).
+    """
+
+    kind: Literal["checkerboard", "charuco"]
+    corners: tuple[int, int]
+    square_m: float
+    marker_m: float | None = None
+    dictionary: str = "DICT_4X4_50"
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("checkerboard", "charuco"):
+            raise ValueError(f"board kind must be checkerboard or charuco, got {self.kind!r}")
+        if min(self.corners) < 2:
+            raise ValueError(f"a board needs at least 2x2 inner corners, got {self.corners}")
+        if self.square_m <= 0:
+            raise ValueError("square size must be positive")
+
+    @classmethod
+    def parse(cls, kind: str, corners: str, square_mm: float, marker_mm: float | None = None,
+              dictionary: str = "DICT_4X4_50") -> Board:
+        """From CLI strings: ``corners="4x7"``, sizes in millimetres."""
+        try:
+            c, r = (int(v) for v in corners.lower().split("x"))
+        except ValueError as e:
+            raise ValueError(f"--corners must look like 4x7, got {corners!r}") from e
+        return cls(kind, (c, r), square_mm / 1000.0, None if marker_mm is None else marker_mm / 1000.0,
+                   dictionary)
+
+    @property
+    def n_corners(self) -> int:
+        return self.corners[0] * self.corners[1]
+
+    def object_points(self) -> np.ndarray:
+        """(M, 3) float64 board-frame corner positions (metres, z = 0), in detection id order."""
+        c, r = self.corners
+        if self.kind == "charuco":
+            return np.asarray(self.charuco_board().getChessboardCorners(), dtype=np.float64)
+        grid = np.mgrid[0:c, 0:r].T.reshape(-1, 2) * self.square_m
+        return np.c_[grid, np.zeros(len(grid))]
+
+    def charuco_board(self):
+        if not hasattr(cv2, "aruco"):
+            raise CalibrationError("ChArUco needs OpenCV's aruco module (opencv-contrib-python-headless)")
+        try:
+            d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        except AttributeError as e:
+            raise CalibrationError(f"unknown ArUco dictionary {self.dictionary!r}") from e
+        marker = self.marker_m if self.marker_m is not None else 0.75 * self.square_m
+        c, r = self.corners
+        return cv2.aruco.CharucoBoard((c + 1, r + 1), self.square_m, marker, d)
+
+    def render(self, px_per_square: int = 80, margin_px: int = 40) -> np.ndarray:
+        """A printable grey image of the board (also used by tests to synthesise views)."""
+        c, r = self.corners
+        w, h = (c + 1) * px_per_square, (r + 1) * px_per_square
+        if self.kind == "charuco":
+            img = self.charuco_board().generateImage((w, h), marginSize=0, borderBits=1)
+        else:
+            yy, xx = np.mgrid[0:h, 0:w] // px_per_square
+            img = np.where((xx + yy) % 2 == 0, 0, 255).astype(np.uint8)
+        return cv2.copyMakeBorder(img, margin_px, margin_px, margin_px, margin_px, cv2.BORDER_CONSTANT,
+                                  value=255)
+
+    def render_origin_px(self, px_per_square: int = 80, margin_px: int = 40) -> tuple[float, float, float]:
+        """(x0, y0, px_per_metre): where board point (0, 0) lies in :meth:`render`'s image."""
+        s = px_per_square
+        return margin_px + s - 0.5, margin_px + s - 0.5, s / self.square_m
+
+
+# ------------------------------------------------------------------ detection
+@dataclass
+class BoardDetection:
+    """One view of the board: ids index :meth:`Board.object_points`; uv (M, 2) pixels."""
+
+    source: str
+    size_wh: tuple[int, int]
+    ids: np.ndarray
+    uv: np.ndarray
+    thumb: np.ndarray | None = field(default=None, repr=False)  # small BGR copy for the PNG
+    thumb_scale: float = 1.0
+
+
+def _to_gray(image: np.ndarray) -> np.ndarray:
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+
+
+def detect_board(board: Board, image: np.ndarray, source: str = "", detect_max_side: int = 1000,
+                 thumb_side: int = 360) -> BoardDetection | None:
+    """Find the board in one image (BGR or grey); None when it is not (fully) seen."""
+    gray = _to_gray(image)
+    h, w = gray.shape
+    if board.kind == "checkerboard":
+        res = _detect_checkerboard(board, gray, detect_max_side)
+    else:
+        res = _detect_charuco(board, gray)
+    if res is None:
+        return None
+    ids, uv = res
+    ts = min(1.0, thumb_side / max(h, w))
+    thumb = cv2.resize(image, None, fx=ts, fy=ts, interpolation=cv2.INTER_AREA) if thumb_side else None
+    return BoardDetection(source, (w, h), ids, uv, thumb, ts)
+
+
+def _detect_checkerboard(board: Board, gray: np.ndarray, max_side: int):
+    h, w = gray.shape
+    s0 = min(1.0, max_side / max(h, w))
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    for s in dict.fromkeys((s0, 0.5 * s0, 1.0)):  # downscaled first, full size last
+        small = gray if s == 1.0 else cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        ok, cor = cv2.findChessboardCorners(small, board.corners, flags)
+        if ok:
+            break
+    else:
+        return None
+    cor = ((cor.reshape(-1, 2) + 0.5) / s - 0.5).astype(np.float32)
+    c, r = board.corners
+    spacing = np.linalg.norm(np.diff(cor.reshape(r, c, 2), axis=1), axis=-1).min()
+    spacing = min(spacing, np.linalg.norm(np.diff(cor.reshape(r, c, 2), axis=0), axis=-1).min())
+    win = int(np.clip(0.3 * spacing, 2, 15))
+    cor = cv2.cornerSubPix(gray, cor.reshape(-1, 1, 2), (win, win), (-1, -1), _SUBPIX)
+    return np.arange(board.n_corners), cor.reshape(-1, 2).astype(np.float64)
+
+
+def _detect_charuco(board: Board, gray: np.ndarray, min_corners: int = 6):
+    det = cv2.aruco.CharucoDetector(board.charuco_board())
+    cc, ci, _, _ = det.detectBoard(gray)
+    if cc is None or ci is None or len(ci) < min_corners:
+        return None
+    ids = ci.ravel().astype(np.int64)
+    uv = cc.reshape(-1, 2).astype(np.float64)
+    obj = board.object_points()[ids]
+    # reject a collinear set: rank of the centred board points must be 2
+    if np.linalg.matrix_rank(obj[:, :2] - obj[:, :2].mean(0), tol=1e-6) < 2:
+        return None
+    return ids, uv
+
+
+# ------------------------------------------------------------------- sources
+def iter_images(sources: Sequence[str | Path], every_s: float = 0.5, max_video_frames: int = 400
+                ) -> Iterator[tuple[str, np.ndarray]]:
+    """(name, BGR image) of every image file, folder entry and sampled video frame."""
+    for src in sources:
+        p = Path(src)
+        if p.is_dir():
+            yield from iter_images(sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES),
+                                   every_s, max_video_frames)
+        elif p.suffix.lower() in VIDEO_SUFFIXES:
+            yield from _iter_video(p, every_s, max_video_frames)
+        else:
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if img is None:
+                log.warning("cannot read image %s", p)
+                continue
+            yield str(p), img
+
+
+def _iter_video(path: Path, every_s: float, max_frames: int):
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise CalibrationError(f"cannot open video {path}")
+    try:
+        fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
+        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        step = max(1, round(every_s * fps))
+        if n > 0 and n / step > max_frames:
+            step = math.ceil(n / max_frames)
+        i = 0
+        while True:
+            ok = cap.grab()
+            if not ok:
+                break
+            if i % step == 0:
+                ok, frame = cap.retrieve()
+                if ok:
+                    yield f"{path}#{i}", frame
+            i += 1
+    finally:
+        cap.release()
+
+
+def _progress(it: Iterable, total: int | None, desc: str, enabled: bool):
+    if not enabled:
+        return it
+    from tqdm import tqdm
+
+    return tqdm(it, total=total, desc=desc, unit="img", disable=not sys.stderr.isatty(), leave=False)
+
+
+def detect_all(board: Board, sources: Sequence[str | Path], progress: bool = True, **kw
+               ) -> tuple[list[BoardDetection], list[str]]:
+    """Detect the board in every source: (detections, names of views without a board)."""
+    dets: list[BoardDetection] = []
+    missed: list[str] = []
+    total = sum(1 for s in sources if Path(s).suffix.lower() in IMAGE_SUFFIXES) or None
+    for name, img in _progress(iter_images(sources), total, "detecting board", progress):
+        d = detect_board(board, img, name, **kw)
+        (dets.append(d) if d is not None else missed.append(name))
+    return dets, missed
+
+
+# --------------------------------------------------------------- calibration
+@dataclass
+class IntrinsicsResult:
+    camera: CameraModel
+    rms_px: float  # over the views kept
+    per_view: list[tuple[str, float]]  # (source, RMS px) of every view kept
+    rejected: list[tuple[str, str]]  # (source, reason)
+    detections: list[BoardDetection]  # the kept views
+    rvecs: list[np.ndarray] = field(default_factory=list)  # board → camera, per kept view
+    tvecs: list[np.ndarray] = field(default_factory=list)
+
+    def summary(self) -> str:
+        c = self.camera
+        lines = [
+            f"camera {c.name}: {c.size_wh[0]}x{c.size_wh[1]}, {len(self.per_view)} views, RMS {self.rms_px:.3f} px",
+            f"  fx {c.K[0, 0]:.2f}  fy {c.K[1, 1]:.2f}  cx {c.K[0, 2]:.2f}  cy {c.K[1, 2]:.2f}",
+            "  dist " + " ".join(f"{v:+.5f}" for v in c.dist),
+        ]
+        lines += [f"  {rms:7.3f} px  {src}" for src, rms in self.per_view]
+        lines += [f"  rejected  {src}: {why}" for src, why in self.rejected]
+        return "\n".join(lines)
+
+
+def view_rms(board: Board, det: BoardDetection, K, dist, rvec, tvec) -> float:
+    obj = board.object_points()[det.ids]
+    uv, _ = cv2.projectPoints(obj, rvec, tvec, K, dist)
+    return float(np.sqrt(np.mean(np.sum((uv.reshape(-1, 2) - det.uv) ** 2, axis=1))))
+
+
+def calibrate_from_detections(board: Board, detections: list[BoardDetection], name: str = "cam",
+                              k3: bool = False, max_views: int = 60, reject_factor: float = 3.0,
+                              reject_floor_px: float = 1.0, min_views: int = 3) -> IntrinsicsResult:
+    """Calibrate one camera from board detections; drops views with outlying RMS (see module doc)."""
+    if not detections:
+        raise CalibrationError("the board was not found in any view")
+    sizes = {d.size_wh for d in detections}
+    if len(sizes) != 1:
+        raise CalibrationError(f"views of one camera must share one size, got {sorted(sizes)}")
+    size = sizes.pop()
+    rejected: list[tuple[str, str]] = []
+    dets = list(detections)
+    if len(dets) > max_views:  # evenly spread over the sequence
+        keep_idx = set(np.linspace(0, len(dets) - 1, max_views).round().astype(int).tolist())
+        rejected += [(d.source, "thinned") for i, d in enumerate(dets) if i not in keep_idx]
+        dets = [d for i, d in enumerate(dets) if i in keep_idx]
+    flags = 0 if k3 else cv2.CALIB_FIX_K3
+    objp = board.object_points()
+    for round_ in range(5):
+        if len(dets) < min_views:
+            raise CalibrationError(f"only {len(dets)} usable views of the board (need {min_views})")
+        O = [objp[d.ids].astype(np.float32) for d in dets]
+        I = [d.uv.astype(np.float32).reshape(-1, 1, 2) for d in dets]
+        try:
+            rms, K, dist, rv, tv = cv2.calibrateCamera(O, I, size, None, None, flags=flags)
+        except cv2.error as e:
+            raise CalibrationError(f"OpenCV calibration failed: {e}") from e
+        per = np.array([view_rms(board, d, K, dist, r, t) for d, r, t in zip(dets, rv, tv)])
+        bad = per > max(reject_floor_px, reject_factor * float(np.median(per)))
+        if not bad.any() or len(dets) - bad.sum() < min_views or round_ == 4:
+            break
+        rejected += [(d.source, f"RMS {e:.2f} px") for d, e, b in zip(dets, per, bad) if b]
+        dets = [d for d, b in zip(dets, bad) if not b]
+    dist = dist.ravel()[:5] if not k3 else dist.ravel()
+    cam = CameraModel(name=name, K=K, dist=dist, size_wh=size)
+    return IntrinsicsResult(cam, float(rms), [(d.source, float(e)) for d, e in zip(dets, per)],
+                            rejected, dets, [np.ravel(r) for r in rv], [np.ravel(t) for t in tv])
+
+
+def calibrate_intrinsics(sources: Sequence[str | Path], board: Board, name: str = "cam",
+                         progress: bool = True, k3: bool = False, detect_max_side: int = 1000,
+                         png: str | Path | None = None, **kw) -> IntrinsicsResult:
+    """Intrinsics of one camera from image files, folders or videos of a board.
+
+    Writes a PNG of the detections when ``png`` is given. Raises CalibrationError.
+    """
+    dets, missed = detect_all(board, sources, progress=progress, detect_max_side=detect_max_side)
+    log.info("board found in %d of %d views", len(dets), len(dets) + len(missed))
+    res = calibrate_from_detections(board, dets, name=name, k3=k3, **kw)
+    res.rejected = [(m, "no board") for m in missed] + res.rejected
+    if png is not None:
+        save_detections_png(board, res, png)
+    return res
+
+
+# ------------------------------------------------------------------------ PNG
+def save_detections_png(board: Board, res: IntrinsicsResult, path: str | Path, cols: int = 6) -> Path:
+    """A contact sheet of the kept views: detected corners (green), reprojections (red), RMS."""
+    tiles = []
+    objp = board.object_points()
+    for d, (_, rms), rv, tv in zip(res.detections, res.per_view, res.rvecs, res.tvecs):
+        if d.thumb is None:
+            continue
+        t = d.thumb.copy() if d.thumb.ndim == 3 else cv2.cvtColor(d.thumb, cv2.COLOR_GRAY2BGR)
+        s = d.thumb_scale
+        proj, _ = cv2.projectPoints(objp[d.ids], rv, tv, res.camera.K, res.camera.dist)
+        for p in d.uv * s:
+            cv2.circle(t, (round(p[0]), round(p[1])), 3, (0, 200, 0), 1, cv2.LINE_AA)
+        for p in proj.reshape(-1, 2) * s:
+            cv2.drawMarker(t, (round(p[0]), round(p[1])), (0, 0, 255), cv2.MARKER_CROSS, 5, 1)
+        label = f"{Path(d.source.split('#')[0]).name[:24]} {rms:.2f}px"
+        cv2.putText(t, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(t, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(t)
+    if not tiles:
+        raise CalibrationError("no thumbnails to draw")
+    th = max(t.shape[0] for t in tiles)
+    tw = max(t.shape[1] for t in tiles)
+    tiles = [cv2.copyMakeBorder(t, 0, th - t.shape[0], 0, tw - t.shape[1], cv2.BORDER_CONSTANT) for t in tiles]
+    while len(tiles) % cols and len(tiles) > cols:
+        tiles.append(np.zeros_like(tiles[0]))
+    rows = [np.hstack(tiles[i:i + cols]) for i in range(0, len(tiles), cols)]
+    sheet = np.vstack(rows)
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(p), sheet):
+        raise CalibrationError(f"cannot write {p}")
+    return p
