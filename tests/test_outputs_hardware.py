@@ -1,0 +1,402 @@
+"""Hardware sinks end to end: retarget → safety → driver on pyserial loop:// and python-can virtual."""
+
+import logging
+import struct
+import threading
+import time
+
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mocapd.daemon.config import OutputConfig
+from mocapd.daemon.sinks import HardwareSink, SinkFanout, build_sinks
+from mocapd.drivers.outputs.hardware import budget_table, make_driver
+from mocapd.drivers.outputs.retarget import Retargeter
+
+sys.path.insert(0, str(Path(__file__).parent))
+from outputs_common import channels, make_pose  # noqa: E402
+
+
+def hw_sink(kind="maestro", n=4, **kw):
+    cfg = OutputConfig(kind=kind, port=kw.pop("port", "loop://"), channels=kw.pop("chans", None) or channels(kind, n),
+                       **kw)
+    return HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+
+
+def drain(sink) -> bytes:
+    ser = sink.driver.link.serial
+    return ser.read(ser.in_waiting) if ser is not None else b""
+
+
+# ----------------------------------------------------------- own decoders
+def decode_compact(data: bytes) -> list[dict[int, float]]:
+    """Maestro compact Set Target frames → per-frame {channel: us} (independent of the encoder)."""
+    frames, cur = [], {}
+    assert len(data) % 4 == 0
+    for i in range(0, len(data), 4):
+        cmd, ch, lo, hi = data[i:i + 4]
+        assert cmd == 0x84 and lo < 128 and hi < 128
+        if ch in cur:
+            frames.append(cur)
+            cur = {}
+        cur[ch] = ((hi << 7) | lo) / 4.0
+    if cur:
+        frames.append(cur)
+    return frames
+
+
+def crc_bitwise(data: bytes) -> int:
+    crc = 0
+    for b in data:
+        crc ^= b << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x8005) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
+    return crc
+
+
+def split_dxl(data: bytes) -> list[tuple[int, int, bytes]]:
+    out, i = [], 0
+    while i < len(data):
+        assert data[i:i + 4] == b"\xff\xff\xfd\x00", data[i:].hex()
+        n = int.from_bytes(data[i + 5:i + 7], "little")
+        pkt = data[i:i + 7 + n]
+        assert int.from_bytes(pkt[-2:], "little") == crc_bitwise(pkt[:-2])
+        body = pkt[7:-2].replace(b"\xff\xff\xfd\xfd", b"\xff\xff\xfd")
+        out.append((pkt[4], body[0], body[1:]))
+        i += 7 + n
+    return out
+
+
+# ------------------------------------------------------------------ Maestro
+def test_maestro_sink_bytes_within_limits_and_ramp_from_neutral():
+    s = hw_sink("maestro", 4, ramp_s=0.5)
+    lo, hi = s.retarget.lo, s.retarget.hi
+    t = 0.0
+    s._tick(t)  # connects, first command = neutral
+    frames = decode_compact(drain(s))
+    assert frames == [{c.index: c.neutral for c in s.cfg.channels}]
+    pose = make_pose(np.full((24, 3), 0.6))
+    prev = np.array([frames[0][c.index] for c in s.cfg.channels])
+    for _ in range(100):
+        t += 0.01
+        s.submit(pose)
+        s._tick(t)
+        (f,) = decode_compact(drain(s))
+        us = np.array([f[c.index] for c in s.cfg.channels])
+        assert (us >= lo).all() and (us <= hi).all()
+        assert (np.abs(us - prev) <= s.retarget.max_speed * 0.01 + 0.25).all()
+        prev = us
+    want = np.clip(s.retarget.commands(pose.pose_aa), lo, hi)
+    np.testing.assert_allclose(prev, want, atol=0.25)
+    assert s.stats()["commands_sent"] == 101 and s.stats()["bytes_sent"] == 101 * 16
+
+
+poses = st.lists(
+    st.tuples(
+        st.floats(0.0, 0.1),
+        st.one_of(st.none(),
+                  st.lists(st.one_of(st.floats(-10, 10), st.sampled_from([np.nan, np.inf, -np.inf, 1e300])),
+                           min_size=3, max_size=3)),
+        st.sampled_from(["tracking", "lost", "reacquired"]),
+    ),
+    min_size=1, max_size=60,
+)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(poses)
+def test_property_bytes_on_loop_decode_within_limits_and_slew(seq):
+    """Adversarial poses in, bytes on loop:// decoded back: always within limits and slew, never NaN."""
+    s = hw_sink("maestro", 4, ramp_s=0.2)
+    lo, hi, sp = s.retarget.lo, s.retarget.hi, s.retarget.max_speed
+    t = 0.0
+    s._tick(t)
+    (f0,) = decode_compact(drain(s))
+    prev = np.array([f0[c.index] for c in s.cfg.channels])
+    for dt, vals, tracking in seq:
+        t += dt
+        if vals is not None:
+            aa = np.tile(np.array(vals), (24, 1))
+            s.submit(make_pose(aa, tracking=tracking))
+        s._tick(t)
+        for f in decode_compact(drain(s)):
+            us = np.array([f[c.index] for c in s.cfg.channels])
+            assert np.isfinite(us).all()
+            assert (us >= lo).all() and (us <= hi).all()
+            assert (np.abs(us - prev) <= sp * min(dt, s.safety.max_dt) + 0.25).all()
+            prev = us
+    s.driver.close()
+
+
+def test_maestro_estop_stops_pulses_and_latches():
+    s = hw_sink("maestro", 3, ramp_s=0.1)
+    t = 0.0
+    for _ in range(10):
+        s.submit(make_pose(np.full((24, 3), 0.3)))
+        s._tick(t)
+        t += 0.01
+    drain(s)
+    s.estop("test")
+    s._tick(t)
+    (f,) = decode_compact(drain(s))
+    assert set(f.values()) == {0.0}  # target 0 = no pulses
+    for _ in range(5):  # latched: nothing more is sent while poses keep coming
+        t += 0.01
+        s.submit(make_pose(np.full((24, 3), 0.3)))
+        s._tick(t)
+        assert drain(s) == b""
+    s.latch.clear()
+    t += 0.01
+    s._tick(t)
+    (f,) = decode_compact(drain(s))
+    assert all(c.min <= f[c.index] <= c.max for c in s.cfg.channels)
+    assert s.stats()["estop"] is False and s.safe_offs == 1
+
+
+def test_estop_input_file_latches(tmp_path):
+    stop_file = tmp_path / "ESTOP"
+    s = hw_sink("maestro", 2, estop_input=str(stop_file))
+    s._tick(0.0)
+    drain(s)
+    s._tick(0.1)
+    drain(s)
+    assert not s.latch.tripped
+    stop_file.touch()
+    s._tick(0.2)
+    assert s.latch.tripped and set(decode_compact(drain(s))[0].values()) == {0.0}
+    stop_file.unlink()
+    s._tick(0.3)
+    assert s.latch.tripped  # latched until cleared, even though the input is gone
+
+
+# ---------------------------------------------------------------- Dynamixel
+def test_dynamixel_torque_on_sync_write_and_torque_off_on_stop():
+    chans = channels("dynamixel", 3)
+    s = hw_sink("dynamixel", chans=chans, baudrate=1_000_000, ramp_s=0.1)
+    real_close = s.driver.close
+    s.driver.close = lambda: None  # keep loop:// readable after the sink has stopped
+    s.start()
+    for _ in range(20):
+        s.submit(make_pose(np.full((24, 3), 0.4)))
+        time.sleep(0.01)
+    s.stop(1.0)
+    ser = s.driver.link.serial
+    got = ser.read(ser.in_waiting)
+    real_close()
+    pkts = split_dxl(bytes(got))
+    ids = [c.index for c in chans]
+    first, last = pkts[0], pkts[-1]
+    assert first[:2] == (0xFE, 0x83) and first[2][:4] == bytes([64, 0, 1, 0])
+    assert list(first[2][4:]) == [v for i in ids for v in (i, 1)]  # torque enable
+    assert last[:2] == (0xFE, 0x83) and list(last[2][4:]) == [v for i in ids for v in (i, 0)]  # disable
+    goals = [p for p in pkts[1:-1]]
+    assert goals and all(p[2][:4] == bytes([116, 0, 4, 0]) for p in goals)
+    for p in goals:
+        d = p[2][4:]
+        for k, c in enumerate(chans):
+            assert d[5 * k] == c.index
+            counts = int.from_bytes(d[5 * k + 1:5 * k + 5], "little", signed=True)
+            deg = counts * 360 / 4096
+            assert c.min - 0.1 <= deg <= c.max + 0.1
+    # the clean stop eased back to neutral before switching torque off
+    d = goals[-1][2][4:]
+    assert [int.from_bytes(d[5 * k + 1:5 * k + 5], "little") for k in range(3)] == [2048] * 3
+
+
+# ------------------------------------------------------------------- SSC-32
+def test_ssc32_group_moves_on_loop():
+    s = hw_sink("ssc32", 3, rate_hz=50)
+    s._tick(0.0)
+    line = drain(s)
+    assert line == b"#1P1500#2P1500#3P1500T20\r"
+    s.stop(0.1)
+
+
+# ----------------------------------------------------------------- port loss
+def test_port_loss_is_reported_and_retried_with_backoff():
+    s = hw_sink("maestro", 2)
+    s._tick(0.0)
+    assert s.connected
+    s.driver.link.serial.close()  # the cable is pulled
+    s.driver.link.url = "/dev/mocapd-no-such-port"
+    s._tick(0.01)
+    assert not s.connected and s.errors == 1 and "DeviceIOError" in s.last_error
+    retries = []
+    t = 0.01
+    while t < 3.0:
+        t += 0.01
+        before = s.errors
+        s._tick(t)
+        if s.errors > before:
+            retries.append(t)
+    gaps = np.diff(retries)
+    assert len(retries) >= 3 and (np.diff(gaps) > 0).all()  # exponential back-off
+    s.driver.link.url = "loop://"  # plugged back in
+    t += 5.0
+    s._tick(t)
+    assert s.connected and s.stats()["reconnects"] == 1
+    assert decode_compact(drain(s)) == [{c.index: c.neutral for c in s.cfg.channels}]  # restarts at neutral
+
+
+def test_other_sinks_carry_on_while_one_port_is_lost():
+    good, bad = hw_sink("maestro", 2, name="good", rate_hz=100), hw_sink("maestro", 2, name="bad", rate_hz=100)
+    bad.driver.link.url = "/dev/mocapd-no-such-port"
+    fan = SinkFanout([good, bad])
+    fan.start()
+    reader_stop = threading.Event()
+
+    def reader():
+        while not reader_stop.is_set():
+            ser = good.driver.link.serial
+            try:
+                ser.read(ser.in_waiting or 1)
+            except Exception:  # port closed under us by the stopping sink, or not open yet
+                time.sleep(0.001)
+
+    th = threading.Thread(target=reader)
+    th.start()
+    try:
+        for _ in range(30):
+            fan.publish(make_pose(np.full((24, 3), 0.2)))
+            time.sleep(0.01)
+    finally:
+        fan.stop(0.2)
+        reader_stop.set()
+        th.join()
+    st_ = fan.stats()
+    assert st_["good"]["commands_sent"] > 10 and st_["good"]["errors"] == 0
+    assert st_["bad"]["commands_sent"] == 0 and st_["bad"]["errors"] >= 1 and not st_["bad"]["connected"]
+
+
+# ---------------------------------------------------------------------- CAN
+def test_odrive_closed_loop_positions_then_idle(request):
+    chan = f"odrive-{request.node.name}"
+    rx = can.Bus(chan, interface="virtual")
+    s = hw_sink("odrive", 2, port=chan, interface="virtual", ramp_s=0.1)
+    try:
+        t = 0.0
+        for _ in range(30):
+            s.submit(make_pose(np.full((24, 3), 0.5)))
+            s._tick(t)
+            t += 0.01
+        s._shutdown(0.2)
+        msgs = []
+        while (m := rx.recv(0.05)) is not None:
+            msgs.append(m)
+    finally:
+        rx.shutdown()
+    nodes = [c.index for c in s.cfg.channels]
+    assert [(m.arbitration_id, m.data[0]) for m in msgs[:2]] == [((n << 5) | 7, 8) for n in nodes]
+    assert [(m.arbitration_id, m.data[0]) for m in msgs[-2:]] == [((n << 5) | 7, 1) for n in nodes]
+    pos = [m for m in msgs if m.arbitration_id & 0x1F == 0x0C]
+    assert len(pos) >= 60 and all(m.dlc == 8 and not m.is_extended_id for m in pos)
+    for m in pos:
+        turns, vff, tff = struct.unpack("<fhh", bytes(m.data))
+        c = s.cfg.channels[nodes.index(m.arbitration_id >> 5)]
+        assert c.min - 1e-6 <= turns <= c.max + 1e-6 and vff == 0 and tff == 0
+
+
+def test_cubemars_enter_command_exit(request):
+    chan = f"cm-{request.node.name}"
+    rx = can.Bus(chan, interface="virtual")
+    s = hw_sink("cubemars", 1, port=chan, interface="virtual", ramp_s=0.1, mit_kp=50.0, mit_kd=1.0)
+    try:
+        t = 0.0
+        for _ in range(5):
+            s._tick(t)
+            t += 0.01
+        s._shutdown(0.1)
+        msgs = []
+        while (m := rx.recv(0.05)) is not None:
+            msgs.append(m)
+    finally:
+        rx.shutdown()
+    motor = s.cfg.channels[0].index
+    assert all(m.arbitration_id == motor for m in msgs)
+    assert bytes(msgs[0].data) == bytes.fromhex("FFFFFFFFFFFFFFFC")
+    assert bytes(msgs[-1].data) == bytes.fromhex("FFFFFFFFFFFFFFFD")
+    # neutral 0 rad, v 0, kp 50, kd 1, t 0: position bytes of the documented all-zero vector, the rest
+    # of the documented (p=1, v=0, kp=50, kd=1, t=0) vector
+    assert bytes(msgs[1].data) == bytes.fromhex("7FFF" + "7FF1993337FF")
+    assert all(len(m.data) == 8 for m in msgs)
+
+
+TEST_DBC = '''VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: Host Joint
+
+BO_ 291 JointCmd: 8 Host
+ SG_ S0 : 0|16@1- (0.01,0) [-180|180] "deg" Joint
+ SG_ S1 : 16|16@1- (0.01,0) [-180|180] "deg" Joint
+ SG_ Mode : 32|8@1+ (1,0) [0|3] "" Joint
+'''
+
+
+def test_dbc_output_encodes_named_signals(tmp_path, request):
+    p = tmp_path / "joint.dbc"
+    p.write_text(TEST_DBC)
+    chan = f"dbc-{request.node.name}"
+    rx = can.Bus(chan, interface="virtual")
+    from mocapd.daemon.config import ChannelConfig
+
+    chans = [ChannelConfig(name=f"j{i}", index=0, joint=j, angle="euler_x", unit="deg", neutral=0.0, min=-90.0,
+                           max=90.0, max_speed=1000.0, signal=f"S{i}") for i, j in enumerate(["l_knee", "r_knee"])]
+    cfg = OutputConfig(kind="dbc", port=chan, interface="virtual", dbc="joint.dbc", message="JointCmd",
+                       static_signals={"Mode": 2}, channels=chans, ramp_s=0.1)
+    (s,) = build_sinks([cfg], config_dir=tmp_path)
+    try:
+        aa = np.zeros((24, 3))
+        aa[4, 0], aa[5, 0] = 0.5, -3.0  # r_knee beyond the limit
+        t = 0.0
+        for _ in range(40):
+            s.submit(make_pose(aa))
+            s._tick(t)
+            t += 0.01
+        last = None
+        while (m := rx.recv(0.05)) is not None:
+            last = m
+    finally:
+        rx.shutdown()
+        s.driver.close()
+    import cantools
+
+    db = cantools.database.load_file(str(p))
+    assert last.arbitration_id == 291
+    d = db.decode_message(291, last.data)
+    assert d["S0"] == pytest.approx(np.degrees(0.5), abs=0.01) and d["S1"] == pytest.approx(-90.0)
+    assert d["Mode"] == 2
+
+
+# ------------------------------------------------------------- byte budget
+def test_24_channels_at_100hz_fit_their_links():
+    table = {b.kind: b for b in budget_table(channels=24, rate_hz=100.0)}
+    # measured: the bytes one tick really puts on loop:// equal the budget's frame size
+    s = hw_sink("maestro", 24, chans=[c.model_copy(update={"index": i}) for i, c in
+                                      enumerate(channels("maestro", 24))])
+    s._tick(0.0)
+    assert len(drain(s)) == table["maestro"].units_per_frame == 96
+    assert table["maestro"].fits  # compact at 115200 (USB CDC is faster still)
+    assert table["odrive"].fits and table["cubemars"].fits  # 1 Mbit/s
+    mm = hw_sink("maestro", 24, protocol="mini_multi").driver.budget(100)
+    assert mm.units_per_frame == 3 + 2 * 24 and mm.fits
+    assert hw_sink("maestro", 24, protocol="pololu", baudrate=200_000).driver.budget(100).fits
+    assert hw_sink("dynamixel", 24, baudrate=1_000_000).driver.budget(100).fits
+    # and the links that do not fit, at their defaults
+    assert not table["ssc32"].fits and not table["dynamixel"].fits
+    assert not hw_sink("odrive", 24, port="x", interface="virtual", baudrate=250_000).driver.budget(100).fits
+
+
+def test_link_that_does_not_fit_warns_at_open(caplog):
+    with caplog.at_level(logging.WARNING):
+        hw_sink("ssc32", 24, rate_hz=100)
+    assert "does not fit its link" in caplog.text
