@@ -1,0 +1,319 @@
+"""Camera extrinsics from a board seen by several cameras, refined jointly.
+
+1. Each view of the board gives the board's pose in that camera (``solvePnP``,
+   IPPE for the planar target).
+2. The world is the board as it lay in the *reference frame* (the frame that
+   the most cameras saw; the board's first corner is the origin, its x along
+   the corner columns, its z into the board). Camera and board poses are
+   chained outwards from it through shared frames (best PnP view first).
+3. A bundle adjustment over every camera pose and every board pose (and,
+   optionally, each camera's intrinsics) minimises the reprojection error of
+   every detected corner: ``scipy.optimize.least_squares`` (trf with a
+   sparse Jacobian pattern: a corner depends on one camera and one board
+   pose only); corners far off after a first solve (> max(3 px, 4 RMS)) are
+   dropped and the problem is solved again (a robust loss converged 100x
+   slower for the same result).
+
+The result is reported as per-camera RMS reprojection error, before and after.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.calibration.intrinsics import Board, BoardDetection, CalibrationError, detect_board, iter_images
+
+log = logging.getLogger(__name__)
+
+
+# ------------------------------------------------------------- pose helpers
+def _T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = np.ravel(t)
+    return T
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    return _T(R.T, -R.T @ t)
+
+
+def rotvec_to_rotmat(rv: np.ndarray) -> np.ndarray:
+    """(..., 3) Rodrigues vectors → (..., 3, 3), with a small-angle branch."""
+    rv = np.asarray(rv, dtype=np.float64)
+    th = np.linalg.norm(rv, axis=-1)[..., None, None]
+    small = th < 1e-8
+    th_s = np.where(small, 1.0, th)
+    Kx = np.zeros(rv.shape[:-1] + (3, 3))
+    Kx[..., 0, 1], Kx[..., 0, 2] = -rv[..., 2], rv[..., 1]
+    Kx[..., 1, 0], Kx[..., 1, 2] = rv[..., 2], -rv[..., 0]
+    Kx[..., 2, 0], Kx[..., 2, 1] = -rv[..., 1], rv[..., 0]
+    a = np.where(small, 1.0 - th**2 / 6.0, np.sin(th_s) / th_s)
+    b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th_s)) / th_s**2)
+    return np.eye(3) + a * Kx + b * (Kx @ Kx)
+
+
+def project_points(K: np.ndarray, dist: np.ndarray, X_cam: np.ndarray) -> np.ndarray:
+    """OpenCV's pinhole + (k1, k2, p1, p2, k3) model, vectorised: K (M,3,3), dist (M,5), X (M,3) → (M,2)."""
+    z = X_cam[:, 2]
+    z = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    x, y = X_cam[:, 0] / z, X_cam[:, 1] / z
+    k1, k2, p1, p2, k3 = (dist[:, i] for i in range(5))
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    u = K[:, 0, 0] * xd + K[:, 0, 1] * yd + K[:, 0, 2]
+    v = K[:, 1, 1] * yd + K[:, 1, 2]
+    return np.stack([u, v], axis=-1)
+
+
+def _dist5(d: np.ndarray) -> np.ndarray:
+    d = np.ravel(d)
+    if d.size > 5 and np.any(np.abs(d[5:]) > 0):
+        raise CalibrationError("bundle adjustment supports the (k1, k2, p1, p2, k3) distortion model only")
+    out = np.zeros(5)
+    out[: min(5, d.size)] = d[:5]
+    return out
+
+
+# ------------------------------------------------------------------ result
+@dataclass
+class ExtrinsicsResult:
+    cameras: dict[str, CameraModel]  # world = board in the reference frame
+    board_poses: dict[object, np.ndarray]  # frame key → (4, 4) board → world
+    reference_frame: object
+    rms_px: float
+    initial_rms_px: float
+    per_camera_rms: dict[str, float]
+    per_camera_views: dict[str, int]
+    n_observations: int
+    success: bool
+    message: str
+
+    def summary(self) -> str:
+        lines = [f"extrinsics: {len(self.cameras)} cameras, {len(self.board_poses)} board poses, "
+                 f"{self.n_observations} corners; RMS {self.initial_rms_px:.3f} px → {self.rms_px:.3f} px "
+                 f"(bundle adjustment: {self.message})"]
+        for n, c in self.cameras.items():
+            C = c.center_world
+            lines.append(f"  {n}: {self.per_camera_views[n]:3d} views, RMS {self.per_camera_rms[n]:.3f} px, "
+                         f"centre [{C[0]:+.3f} {C[1]:+.3f} {C[2]:+.3f}] m")
+        return "\n".join(lines)
+
+
+# -------------------------------------------------------------- detection
+def detect_views(board: Board, sources: Mapping[str, Sequence[str | Path]], progress: bool = True,
+                 every_s: float = 0.5, **kw) -> dict[str, dict[object, BoardDetection]]:
+    """Board detections per camera, keyed by synchronised frame.
+
+    ``sources[camera]`` is that camera's images (the i-th file of every camera
+    is frame i, in sorted order) or a video (frame key = frame number).
+    """
+    from mocapd.calibration.intrinsics import _progress
+
+    out: dict[str, dict[object, BoardDetection]] = {}
+    for cam, srcs in sources.items():
+        files = [Path(s) for s in srcs]
+        if len(files) == 1 and files[0].is_dir():
+            files = sorted(files[0].iterdir())
+        dets: dict[object, BoardDetection] = {}
+        items = list(enumerate(files))
+        for i, f in _progress(items, len(items), f"detecting board ({cam})", progress):
+            for name, img in iter_images([f], every_s=every_s):
+                key = int(name.rsplit("#", 1)[1]) if "#" in name else i
+                d = detect_board(board, img, name, thumb_side=0, **kw)
+                if d is not None:
+                    dets[key] = d
+        out[cam] = dets
+    return out
+
+
+# ------------------------------------------------------------- estimation
+def _pnp(board: Board, cam: CameraModel, det: BoardDetection) -> tuple[np.ndarray, float]:
+    obj = board.object_points()[det.ids]
+    flags = cv2.SOLVEPNP_IPPE if len(obj) >= 4 else cv2.SOLVEPNP_ITERATIVE
+    ok, rv, tv = cv2.solvePnP(obj, det.uv, cam.K, cam.dist, flags=flags)
+    if not ok:
+        raise CalibrationError(f"solvePnP failed for {det.source}")
+    rv, tv = cv2.solvePnPRefineLM(obj, det.uv, cam.K, cam.dist, rv, tv)
+    proj, _ = cv2.projectPoints(obj, rv, tv, cam.K, cam.dist)
+    err = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - det.uv) ** 2, axis=1))))
+    return _T(cv2.Rodrigues(rv)[0], tv), err
+
+
+def initial_poses(board: Board, cams: Mapping[str, CameraModel],
+                  detections: Mapping[str, Mapping[object, BoardDetection]], reference_frame=None):
+    """Chain PnP poses: (camera world→cam 4x4 by name, board→world 4x4 by frame, reference frame)."""
+    pnp = {}  # (cam, frame) -> (T_cam_board, err)
+    for c, dets in detections.items():
+        for f, d in dets.items():
+            pnp[(c, f)] = _pnp(board, cams[c], d)
+    if not pnp:
+        raise CalibrationError("no camera saw the board")
+    frames: dict[object, list[str]] = {}
+    for c, f in pnp:
+        frames.setdefault(f, []).append(c)
+    if reference_frame is None:
+        reference_frame = max(frames, key=lambda f: (len(frames[f]), -sum(pnp[(c, f)][1] for c in frames[f])))
+    T_cw: dict[str, np.ndarray] = {}
+    T_wb: dict[object, np.ndarray] = {reference_frame: np.eye(4)}
+    changed = True
+    while changed:
+        changed = False
+        # cameras from known board poses
+        for c in cams:
+            if c in T_cw:
+                continue
+            cands = [(pnp[(c, f)][1], f) for f in T_wb if (c, f) in pnp]
+            if cands:
+                _, f = min(cands, key=lambda x: x[0])
+                T_cw[c] = pnp[(c, f)][0] @ _inv(T_wb[f])
+                changed = True
+        # board poses from known cameras
+        for f, seen in frames.items():
+            if f in T_wb:
+                continue
+            cands = [(pnp[(c, f)][1], c) for c in seen if c in T_cw]
+            if cands:
+                _, c = min(cands, key=lambda x: x[0])
+                T_wb[f] = _inv(T_cw[c]) @ pnp[(c, f)][0]
+                changed = True
+    missing = [c for c in cams if c not in T_cw]
+    if missing:
+        raise CalibrationError(f"cameras {missing} share no board view with the others")
+    return T_cw, T_wb, reference_frame
+
+
+def bundle_adjust(board: Board, cams: Mapping[str, CameraModel],
+                  detections: Mapping[str, Mapping[object, BoardDetection]],
+                  T_cw: Mapping[str, np.ndarray], T_wb: Mapping[object, np.ndarray], reference_frame,
+                  refine_intrinsics: bool = False, loss: str = "linear", f_scale_px: float = 1.0,
+                  max_nfev: int = 100, outlier_px: float = 3.0):
+    """Joint refinement; returns (T_cw, T_wb, cams, per-observation residual (M, 2) before, after, result)."""
+    names = list(cams)
+    frames = [f for f in T_wb if f != reference_frame]
+    fidx = {f: i for i, f in enumerate(frames)}
+    objp = board.object_points()
+    ci, fi, obj, uv = [], [], [], []
+    for c, dets in detections.items():
+        if c not in cams:
+            continue
+        for f, d in dets.items():
+            if f not in T_wb:
+                continue
+            n = len(d.ids)
+            ci.append(np.full(n, names.index(c)))
+            fi.append(np.full(n, fidx.get(f, -1)))
+            obj.append(objp[d.ids])
+            uv.append(d.uv)
+    ci, fi = np.concatenate(ci), np.concatenate(fi)
+    obj, uv = np.concatenate(obj), np.concatenate(uv)
+    M, C, F = len(ci), len(names), len(frames)
+    n_int = 8 if refine_intrinsics else 0  # fx fy cx cy k1 k2 p1 p2 (k3 kept)
+
+    def pose6(T):
+        return np.r_[cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]]
+
+    K0 = np.stack([cams[n].K for n in names])
+    D0 = np.stack([_dist5(cams[n].dist) for n in names])
+    x0 = np.concatenate([np.concatenate([pose6(T_cw[n]) for n in names]),
+                         np.concatenate([pose6(T_wb[f]) for f in frames]) if F else np.zeros(0)])
+    if refine_intrinsics:
+        intr0 = np.concatenate([[K0[i, 0, 0], K0[i, 1, 1], K0[i, 0, 2], K0[i, 1, 2], *D0[i, :4]] for i in range(C)])
+        x0 = np.r_[x0, intr0]
+
+    def unpack(x):
+        cp = x[: 6 * C].reshape(C, 6)
+        fp = x[6 * C: 6 * C + 6 * F].reshape(F, 6)
+        K, D = K0.copy(), D0.copy()
+        if refine_intrinsics:
+            ip = x[6 * C + 6 * F:].reshape(C, n_int)
+            K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = ip[:, 0], ip[:, 1], ip[:, 2], ip[:, 3]
+            D[:, :4] = ip[:, 4:8]
+        return cp, fp, K, D
+
+    def residual(x):
+        cp, fp, K, D = unpack(x)
+        Rc = rotvec_to_rotmat(cp[:, :3])
+        Xw = obj.copy()
+        if F:
+            Rf = rotvec_to_rotmat(fp[:, :3])
+            m = fi >= 0
+            Xw[m] = np.einsum("mij,mj->mi", Rf[fi[m]], obj[m]) + fp[fi[m], 3:]
+        Xc = np.einsum("mij,mj->mi", Rc[ci], Xw) + cp[ci, 3:]
+        return (project_points(K[ci], D[ci], Xc) - uv).ravel()
+
+    A = lil_matrix((2 * M, x0.size), dtype=np.int8)
+    rows = np.arange(M)
+    for k in range(6):
+        A[2 * rows, 6 * ci + k] = 1
+        A[2 * rows + 1, 6 * ci + k] = 1
+        m = fi >= 0
+        A[2 * rows[m], 6 * C + 6 * fi[m] + k] = 1
+        A[2 * rows[m] + 1, 6 * C + 6 * fi[m] + k] = 1
+    if refine_intrinsics:
+        for k in range(n_int):
+            A[2 * rows, 6 * C + 6 * F + n_int * ci + k] = 1
+            A[2 * rows + 1, 6 * C + 6 * F + n_int * ci + k] = 1
+    r0 = residual(x0).reshape(M, 2)
+    A = A.tocsr()
+    # Plain least squares converges in a few iterations; outlying corners
+    # (> max(outlier_px, 4 RMS)) are then dropped and the problem solved again.
+    keep = np.ones(M, dtype=bool)
+    for _ in range(3):
+        rows2 = np.repeat(keep, 2)
+
+        def fun(x, rows2=rows2):
+            return residual(x)[rows2]
+
+        res = least_squares(fun, x0, jac_sparsity=A[rows2], method="trf", loss=loss, f_scale=f_scale_px,
+                            x_scale="jac", max_nfev=max_nfev)
+        x0 = res.x
+        e = np.linalg.norm(residual(x0).reshape(M, 2), axis=1)
+        rms = float(np.sqrt(np.mean(e[keep] ** 2)))
+        new_keep = e < max(outlier_px, 4.0 * rms)
+        if np.array_equal(new_keep, keep) or new_keep.sum() < 0.5 * M:
+            break
+        keep = new_keep
+    cp, fp, K, D = unpack(res.x)
+    T_cw2 = {n: _T(rotvec_to_rotmat(cp[i, :3]), cp[i, 3:]) for i, n in enumerate(names)}
+    T_wb2 = {reference_frame: np.eye(4)}
+    T_wb2.update({f: _T(rotvec_to_rotmat(fp[i, :3]), fp[i, 3:]) for i, f in enumerate(frames)})
+    cams2 = {n: cams[n].with_intrinsics(K=K[i], dist=D[i] if cams[n].dist.size <= 5 else cams[n].dist)
+             for i, n in enumerate(names)}
+    r1 = residual(res.x).reshape(M, 2)
+    return T_cw2, T_wb2, cams2, (ci[keep], r0[keep], r1[keep]), res
+
+
+def calibrate_extrinsics(board: Board, cams: Mapping[str, CameraModel],
+                         detections: Mapping[str, Mapping[object, BoardDetection]],
+                         reference_frame=None, refine_intrinsics: bool = False, **kw) -> ExtrinsicsResult:
+    """Poses of every camera (intrinsics from ``cams``) from synchronised board views."""
+    cams = {n: c for n, c in cams.items() if detections.get(n)}
+    absent = [n for n in detections if n not in cams and detections[n]]
+    if absent:
+        raise CalibrationError(f"no intrinsics for cameras {absent}")
+    if len(cams) < 1:
+        raise CalibrationError("no camera saw the board")
+    T_cw, T_wb, ref = initial_poses(board, cams, detections, reference_frame)
+    T_cw, T_wb, cams2, (ci, r0, r1), res = bundle_adjust(board, cams, detections, T_cw, T_wb, ref,
+                                                         refine_intrinsics=refine_intrinsics, **kw)
+    names = list(cams)
+    e1 = np.sum(r1**2, axis=1)
+    out = {n: cams2[n].with_pose(T_cw[n][:3, :3], T_cw[n][:3, 3]) for n in names}
+    per = {n: float(np.sqrt(np.mean(e1[ci == i]))) for i, n in enumerate(names)}
+    views = {n: sum(1 for f in detections[n] if f in T_wb) for n in names}
+    return ExtrinsicsResult(out, T_wb, ref, float(np.sqrt(np.mean(e1))),
+                            float(np.sqrt(np.mean(np.sum(r0**2, axis=1)))), per, views, int(len(ci)),
+                            bool(res.success), str(res.message))
