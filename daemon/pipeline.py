@@ -388,13 +388,16 @@ class _CameraWorker:
                     self._close_src()
                     continue
                 if f is None:
-                    if self.ended or getattr(self.src, "eof", False):
+                    if self.ended or getattr(self.src, "at_end", False) or getattr(self.src, "eof", False):
                         self.ended = True
                         log.info("camera %s: end of stream after %d frames", self.name, self.frames)
                         break
-                    self.failures += 1
-                    self.up = False
+                    if time.monotonic() - self.last_frame_mono > self.cfg.read_timeout_s:
+                        self.up = False
                     continue
+                if p.data_time and "pts_ns" in f.meta:
+                    # replay: the file's own time, identical on every run
+                    f = dataclasses.replace(f, timestamp_ns=int(f.meta["pts_ns"]))
                 if f.timestamp_ns <= self.last_ts:  # a driver must never go back in time
                     log.debug("camera %s: frame out of order dropped", self.name)
                     continue
@@ -455,12 +458,15 @@ class _CameraWorker:
         p._perception_done(self.name)
 
     def stats(self) -> dict:
-        s = {"frames": self.frames, "failures": self.failures, "reconnects": self.reconnects,
-             "up": self.up, "ended": self.ended, "drops": self.box.drops}
+        failures, reconnects = self.failures, self.reconnects
         src_stats = getattr(self.src, "stats", None)
-        if isinstance(src_stats, dict):
-            s["driver"] = dict(src_stats)
-        return s
+        if src_stats is not None and not isinstance(src_stats, dict):
+            src_stats = getattr(src_stats, "as_dict", lambda: None)()
+        if isinstance(src_stats, dict):  # the driver reconnects on its own: add its counts
+            self._driver = (int(src_stats.get("failures", 0)), int(src_stats.get("reconnects", 0)))
+        df, dr = getattr(self, "_driver", (0, 0))
+        return {"frames": self.frames, "failures": failures + df, "reconnects": reconnects + dr,
+                "up": self.up, "ended": self.ended, "drops": self.box.drops}
 
     def join(self, timeout: float) -> None:
         end = time.monotonic() + timeout
@@ -479,11 +485,14 @@ class Pipeline:
     """
 
     def __init__(self, cfg: Config, components: Components | None = None, *, lossless: bool = False,
+                 data_time: bool | None = None,
                  on_result: Callable[[FrameResult], None] | None = None,
-                 recording_path: str | Path | None = None):
+                 recording_path: str | Path | None = None, calibration: dict | None = None):
         self.cfg = cfg
         self.comp = components or default_components()
         self.lossless = lossless
+        # files stamped with their own time (meta pts_ns) so results never depend on the wall clock
+        self.data_time = lossless if data_time is None else data_time
         self.on_result = on_result
         self.recording_path = Path(recording_path) if recording_path else None
         self.metrics = PipelineMetrics(self.stats)
@@ -506,7 +515,7 @@ class Pipeline:
         fc = cfg.filter
         self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
-        self.calibration = self._load_calibration()
+        self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
         self.workers = {c.name: _CameraWorker(self, c, self.calibration.get(c.name)) for c in cfg.cameras}
         self._perc_alive = set(self.workers)
         self._fusion_box: KeyedMailbox = KeyedMailbox("fusion", lossless=lossless)
@@ -522,7 +531,9 @@ class Pipeline:
             return {}
         if self.comp.load_calibration is None:
             raise MocapError("no calibration loader available")
-        cams = self.comp.load_calibration(path)
+        return self._match_calibration(self.comp.load_calibration(path))
+
+    def _match_calibration(self, cams: dict) -> dict:
         names = [c.name for c in self.cfg.cameras]
         missing = [n for n in names if n not in cams]
         if missing and len(cams) >= len(names):

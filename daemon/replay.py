@@ -1,0 +1,298 @@
+"""``mocapd replay``: videos (one per camera) or an MCAP recording through the pipeline.
+
+``--fast`` (default) processes every frame in order with backpressure
+instead of dropping, stamps frames with the file's own time and never reads
+the wall clock in any computation, so the same input and config give a
+byte-identical POSES.npz on every run. ``--realtime`` plays the files at
+their recorded timing through the live (dropping) pipeline, like a camera.
+
+POSES.npz (written with fixed zip metadata, uncompressed, no pickles):
+``poses (T,72)``, ``betas (10,)``, ``trans (T,3)``, ``scale (T,)``,
+``kp2d (C,T,26,2)``, ``kp2d_conf (C,T,26)``, ``kp3d (T,26,3)``,
+``kp3d_conf (T,26)``, ``timestamps_ns (T,)``, ``tracking (T,)`` (str:
+tracking / lost / reacquired / none), plus ``cameras (C,)``, ``frame``,
+``mocap_framerate`` and ``gender`` (AMASS-style). One row per frame set; a
+row without a pose holds NaN (and ``tracking`` says why).
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mocapd.daemon.config import Config, load_config, validate_dict
+from mocapd.daemon.errors import ConfigError, MocapError
+from mocapd.daemon.pipeline import Components, FrameResult, Pipeline
+from mocapd.fitting.types import N_KP
+
+log = logging.getLogger("mocapd.replay")
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("inputs", nargs="+", metavar="INPUT",
+                   help="video files (one per camera, in calibration order) or one MCAP recording")
+    p.add_argument("--config", "-c", metavar="FILE", default=None,
+                   help="config for model, fitting, filter and outputs (its [[cameras]] are replaced by INPUT)")
+    p.add_argument("--calib", metavar="FILE", default=None,
+                   help="calibration (anipose/Pose2Sim TOML or .qca.txt); default: the MCAP's, else none")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--fast", dest="realtime", action="store_false",
+                   help="every frame, as fast as possible, deterministic (default)")
+    g.add_argument("--realtime", dest="realtime", action="store_true",
+                   help="recorded timing through the live pipeline (stale frames dropped)")
+    p.set_defaults(realtime=False)
+    p.add_argument("--out-poses", metavar="POSES.npz", required=True, help="pose file to write")
+    p.add_argument("--out-recording", metavar="OUT.mcap", default=None, help="also record frames, keypoints, poses")
+    p.add_argument("--names", default=None, help="comma-separated camera names (default: the file stems)")
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frame sets")
+    p.add_argument("--no-outputs", action="store_true", help="ignore the config's [[outputs]]")
+    p.add_argument("--preview", action="store_true", help="serve the live preview page while replaying")
+
+
+# ------------------------------------------------------------------ config
+def mcap_cameras(path: Path) -> list[str]:
+    """Camera names of a recording: its ``/<camera>/image`` topics, in channel order."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+    except Exception as e:
+        raise MocapError(f"{path}: cannot read the MCAP summary: {e}") from e
+    names = []
+    chans = summary.channels.values() if summary is not None else []
+    for ch in sorted(chans, key=lambda c: c.id):
+        parts = ch.topic.strip("/").split("/")
+        if len(parts) == 2 and parts[1] == "image" and parts[0] not in names:
+            names.append(parts[0])
+    if not names:
+        raise MocapError(f"{path}: no /<camera>/image topic in this recording")
+    return names
+
+
+def mcap_calibration(path: Path) -> dict:
+    """The recording's ``/calibration`` (empty when it has none or no reader is available)."""
+    try:
+        from mocapd.drivers.recording import read_recording
+    except ImportError:
+        return {}
+    try:
+        return dict(read_recording(path).calibration or {})
+    except Exception as e:
+        log.warning("%s: calibration not readable: %s", path, e)
+        return {}
+
+
+def replay_config(inputs: list[str | Path], base: Config | None = None, *, realtime: bool = False,
+                  names: list[str] | None = None, outputs: bool = True) -> Config:
+    """``base`` (or the default config) with its cameras replaced by ``inputs``."""
+    base = base or load_config(None)
+    paths = [Path(p).expanduser().resolve() for p in inputs]
+    for p in paths:
+        if not p.exists():
+            raise ConfigError(f"{p}: no such file")
+    d = base.model_dump(exclude={"source"})
+    d["recording"] = {**d["recording"], "enabled": False}
+    if not outputs:
+        d["outputs"] = []
+    if len(paths) == 1 and paths[0].suffix == ".mcap":
+        cams = mcap_cameras(paths[0])
+        d["cameras"] = [{"name": n, "kind": "mcap", "path": str(paths[0]), "topic": f"/{n}/image",
+                         "realtime": realtime} for n in cams]
+    else:
+        bad = [p for p in paths if p.suffix.lower() not in VIDEO_SUFFIXES]
+        if bad:
+            raise ConfigError(f"{bad[0]}: not a video file (or give exactly one .mcap)")
+        ns = names or [p.stem for p in paths]
+        if len(ns) != len(paths) or len(set(ns)) != len(ns):
+            raise ConfigError("--names: one unique name per input")
+        d["cameras"] = [{"name": n, "kind": "video", "path": str(p), "realtime": realtime,
+                         "read_timeout_s": 5.0} for n, p in zip(ns, paths, strict=True)]
+    d["rig"] = {**d["rig"], "calibration": None}
+    return validate_dict(d, base.source or "<replay>").model_copy(update={"source": base.source})
+
+
+def load_calibration_any(path: str | Path) -> dict:
+    from mocapd.calibration.formats import load_calibration
+
+    return load_calibration(path)
+
+
+# ------------------------------------------------------------------ results
+@dataclass
+class ReplayRun:
+    results: list[FrameResult]
+    cameras: list[str]
+    wall_s: float
+    stats: dict
+    summary: dict  # metrics.summary(): {stage: {p50, p99, count}}
+    recording: Path | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def frames(self) -> int:
+        return len(self.results)
+
+    @property
+    def tracked(self) -> int:
+        return sum(1 for r in self.results if r.pose is not None and r.tracking in ("tracking", "reacquired"))
+
+
+def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float | None = None) -> dict:
+    """The POSES.npz arrays of a replay (see the module docstring)."""
+    T, C = len(results), len(cameras)
+    poses = np.full((T, 72), np.nan)
+    trans = np.full((T, 3), np.nan)
+    scale = np.full(T, np.nan)
+    kp2d = np.full((C, T, N_KP, 2), np.nan)
+    kp2d_conf = np.zeros((C, T, N_KP))
+    kp3d = np.full((T, N_KP, 3), np.nan)
+    kp3d_conf = np.zeros((T, N_KP))
+    ts = np.zeros(T, dtype=np.int64)
+    tracking = np.array([r.tracking or "none" for r in results], dtype="<U10")
+    betas = np.zeros(10)
+    frame = ""
+    for t, r in enumerate(results):
+        ts[t] = r.timestamp_ns
+        for c, name in enumerate(cameras):
+            kp = r.keypoints.get(name)
+            if kp is not None:
+                kp2d[c, t] = kp.uv_px
+                kp2d_conf[c, t] = kp.conf
+        if r.kp3d is not None:
+            kp3d[t] = r.kp3d.xyz_m
+            kp3d_conf[t] = r.kp3d.conf
+        if r.pose is not None:
+            poses[t] = r.pose.pose_aa.ravel()
+            trans[t] = r.pose.trans_m
+            scale[t] = r.pose.scale
+            betas = np.asarray(r.pose.betas, dtype=np.float64)
+            frame = r.pose.frame
+    if fps is None:
+        d = np.diff(ts)
+        fps = float(1e9 / np.median(d)) if d.size and np.median(d) > 0 else 0.0
+    return {
+        "poses": poses, "betas": betas, "trans": trans, "scale": scale, "kp2d": kp2d, "kp2d_conf": kp2d_conf,
+        "kp3d": kp3d, "kp3d_conf": kp3d_conf, "timestamps_ns": ts, "tracking": tracking,
+        "cameras": np.array(cameras, dtype="<U64"), "frame": np.array(frame, dtype="<U64"),
+        "mocap_framerate": np.array(round(fps, 6)), "gender": np.array("neutral", dtype="<U16"),
+    }
+
+
+def save_npz_deterministic(path: str | Path, arrays: dict) -> Path:
+    """An .npz numpy can load, byte-identical for identical arrays (fixed zip
+    dates, sorted members, stored uncompressed, no pickles)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
+        for name in sorted(arrays):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.asarray(arrays[name]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.external_attr = 0o644 << 16
+            z.writestr(info, buf.getvalue())
+    tmp.replace(path)
+    return path
+
+
+# ------------------------------------------------------------------ run
+def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = None,
+               out_recording: str | Path | None = None, max_frames: int | None = None,
+               components: Components | None = None, preview=None, on_result=None) -> ReplayRun:
+    """Run ``cfg``'s (file) cameras through the pipeline to their end; collect every result."""
+    results: list[FrameResult] = []
+    enough = __import__("threading").Event()
+
+    def collect(r: FrameResult) -> None:
+        if max_frames is not None and len(results) >= max_frames:
+            enough.set()
+            return
+        results.append(r)
+        if on_result is not None:
+            on_result(r)
+        if max_frames is not None and len(results) >= max_frames:
+            enough.set()
+
+    pipe = Pipeline(cfg, components, lossless=fast, on_result=collect, recording_path=out_recording,
+                    calibration=calibration)
+    if preview is not None:
+        pipe.add_frame_listener(preview.publish_frame)
+        pipe.add_keypoint_listener(preview.publish_keypoints)
+        pipe.add_pose_listener(preview.publish_pose)
+    t0 = time.perf_counter()
+    pipe.start()
+    try:
+        while not pipe.wait_done(0.2):
+            if enough.is_set():
+                break
+    except KeyboardInterrupt:
+        log.warning("interrupted: writing what was processed")
+    finally:
+        pipe.stop(timeout=cfg.daemon.shutdown_timeout_s + (30.0 if fast else 0.0))
+    wall = time.perf_counter() - t0
+    return ReplayRun(results, [c.name for c in cfg.cameras], wall, pipe.stats(), pipe.metrics.summary(),
+                     getattr(pipe, "recording_file", None), {"multiview": pipe.multiview})
+
+
+def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
+    n = run.frames
+    rows = [
+        ("frames", f"{n}"),
+        ("throughput", f"{n / run.wall_s:.1f} frame sets/s" if run.wall_s > 0 else "-"),
+        ("tracking", f"{100.0 * run.tracked / n:.1f} %" if n else "-"),
+        ("cameras", f"{len(run.cameras)} ({'triangulated' if run.extra.get('multiview') else 'single view'})"),
+    ]
+    for stage in ("perception", "fusion", "fitting", "filter", "e2e"):
+        s = run.summary.get(stage)
+        if s and s.get("count"):
+            rows.append((f"{stage} latency", f"p50 {s['p50']:.1f} ms  p99 {s['p99']:.1f} ms  (n={s['count']})"))
+    drops = {k: v for k, v in run.stats.get("drops", {}).items() if v}
+    if drops:
+        rows.append(("drops", ", ".join(f"{k} {v}" for k, v in drops.items())))
+    for name, st in run.stats.get("sinks", {}).items():
+        keys = [k for k in ("sent", "submitted", "drops", "errors", "clients") if k in st]
+        rows.append((f"sink {name}", ", ".join(f"{k} {st[k]}" for k in keys) or "-"))
+    return rows
+
+
+def format_table(rows: list[tuple[str, str]]) -> str:
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
+
+
+def main(args) -> int:
+    base = load_config(args.config) if args.config else None
+    names = args.names.split(",") if args.names else None
+    cfg = replay_config(args.inputs, base, realtime=args.realtime, names=names, outputs=not args.no_outputs)
+    calib = None
+    if args.calib:
+        calib = load_calibration_any(args.calib)
+    elif cfg.cameras[0].kind == "mcap":
+        calib = mcap_calibration(Path(cfg.cameras[0].path)) or None
+    preview = None
+    if args.preview:
+        from mocapd.daemon.preview import PreviewServer
+
+        preview = PreviewServer.from_config(cfg.preview).start()
+        print(f"preview: {preview.url}", flush=True)
+    try:
+        run = run_replay(cfg, fast=not args.realtime, calibration=calib, out_recording=args.out_recording,
+                         max_frames=args.max_frames)
+    finally:
+        if preview is not None:
+            preview.stop()
+    if not run.results:
+        raise MocapError("no frame was processed (is the input readable?)")
+    save_npz_deterministic(args.out_poses, results_to_arrays(run.results, run.cameras))
+    print(format_table(summary_rows(run)))
+    print(f"poses: {args.out_poses}" + (f"\nrecording: {run.recording}" if run.recording else ""))
+    return 0

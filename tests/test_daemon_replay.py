@@ -1,0 +1,90 @@
+"""Replay: complete, deterministic pose files (fakes), and the real path on the Pose2Sim clip."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from daemon_fakes import FakeRig, FakeSink, calibration_for, make_components  # noqa: E402
+
+from mocapd.daemon.errors import ConfigError  # noqa: E402
+from mocapd.daemon.replay import (  # noqa: E402
+    replay_config,
+    results_to_arrays,
+    run_replay,
+    save_npz_deterministic,
+)
+
+KEYS = {"poses", "betas", "trans", "scale", "kp2d", "kp2d_conf", "kp3d", "timestamps_ns", "tracking"}
+
+
+def _videos(tmp_path, n):
+    out = []
+    for i in range(n):
+        p = tmp_path / f"cam{i}.mp4"
+        p.write_bytes(b"")
+        out.append(p)
+    return out
+
+
+def _replay(tmp_path, n_cams, out_name):
+    rig = FakeRig(fps=60, n_frames=50, file_time=True, meta_fn=lambda c, s: {"none": 20 <= s < 25})
+    cfg = replay_config(_videos(tmp_path, n_cams), outputs=False)
+    calib = calibration_for([c.name for c in cfg.cameras]) if n_cams > 1 else None
+    comp = make_components(rig, [FakeSink(queue_len=100)])
+    run = run_replay(cfg, fast=True, calibration=calib, components=comp)
+    path = save_npz_deterministic(tmp_path / out_name, results_to_arrays(run.results, run.cameras))
+    return run, path
+
+
+@pytest.mark.parametrize("n_cams", [1, 2])
+def test_fast_replay_writes_every_frame_byte_identically(tmp_path, n_cams):
+    run_a, a = _replay(tmp_path, n_cams, "a.npz")
+    run_b, b = _replay(tmp_path, n_cams, "b.npz")
+    assert hashlib.sha256(a.read_bytes()).digest() == hashlib.sha256(b.read_bytes()).digest()
+    d = np.load(a)
+    assert KEYS <= set(d.files)
+    T = 50
+    assert d["poses"].shape == (T, 72) and d["trans"].shape == (T, 3) and d["scale"].shape == (T,)
+    assert d["kp2d"].shape == (n_cams, T, 26, 2) and d["kp2d_conf"].shape == (n_cams, T, 26)
+    assert d["kp3d"].shape == (T, 26, 3) and d["betas"].shape == (10,)
+    assert d["timestamps_ns"].dtype == np.int64 and np.all(np.diff(d["timestamps_ns"]) > 0)
+    assert d["timestamps_ns"][0] == 0  # the file's own time, not the wall clock
+    assert d["tracking"][0] == "tracking"
+    # frames without a person: no pose of theirs (NaN, or the held pose flagged lost)
+    assert np.isnan(d["kp2d"][0, 20:25]).all()
+    assert np.isfinite(d["poses"][:20]).all()
+
+
+def test_replay_config_rejects_what_it_cannot_play(tmp_path):
+    txt = tmp_path / "x.txt"
+    txt.write_text("")
+    with pytest.raises(ConfigError, match="not a video"):
+        replay_config([txt])
+    with pytest.raises(ConfigError, match="no such file"):
+        replay_config([tmp_path / "missing.mp4"])
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_replay_cli_on_the_demo_clip_is_deterministic(tmp_path, pose2sim_demo):
+    pytest.importorskip("mocapd.fitting.streaming")
+    vid = pose2sim_demo / "videos" / "cam01.mp4"
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"p{k}.npz"
+        r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "replay", str(vid), "--fast",
+                            "--max-frames", "10", "--no-outputs", "--out-poses", str(out)],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1]
+    d = np.load(tmp_path / "p0.npz")
+    assert d["poses"].shape == (10, 72) and (d["tracking"] != "none").sum() >= 8
+    assert np.isfinite(d["poses"][d["tracking"] == "tracking"]).all()
