@@ -1,0 +1,191 @@
+"""BVH of the SMPL skeleton (opens in Blender, MotionBuilder, ...).
+
+Hierarchy: the 24 SMPL joints under their SMPL names, ROOT ``pelvis``; the
+five leaves (feet, head, hands) end in an ``End Site`` 5 cm on along their
+bone. Offsets are the rest offsets of the first pose written (scaled, metres;
+y up as SMPL). Channels: the root has ``Xposition Yposition Zposition
+Zrotation Xrotation Yrotation``, every other joint ``Zrotation Xrotation
+Yrotation``; a joint's local rotation is R = Rz(a) @ Rx(b) @ Ry(c) (intrinsic
+ZXY, angles in degrees, as BVH readers apply them). The root position is the
+posed pelvis position, the root OFFSET is 0.
+
+Written as it goes: the header's ``Frames:`` and ``Frame Time:`` fields are
+fixed-width and patched on every flush, so a crash leaves a readable file.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mocapd.daemon.errors import RecordingError
+from mocapd.daemon.sinks import EventSink
+from mocapd.drivers.outputs.skeleton import LEAVES, rest_offsets, to_yup
+from mocapd.fitting import rotations as rot
+from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS
+
+log = logging.getLogger(__name__)
+ORDER = "zxy"
+_FRAMES_W = 10
+END_SITE_M = 0.05
+
+
+def hierarchy(offsets_m: np.ndarray) -> str:
+    """The HIERARCHY section for (24, 3) rest offsets (row 0 ignored: root OFFSET 0)."""
+    children = {i: [j for j in range(24) if SMPL_PARENTS[j] == i] for i in range(24)}
+    lines = ["HIERARCHY"]
+
+    def f(v):
+        return " ".join(f"{x:.6f}" for x in v)
+
+    def emit(i: int, depth: int) -> None:
+        ind = "\t" * depth
+        if i == 0:
+            lines.append(f"ROOT {SMPL_JOINTS[i]}")
+        else:
+            lines.append(f"{ind}JOINT {SMPL_JOINTS[i]}")
+        lines.append(f"{ind}{{")
+        lines.append(f"{ind}\tOFFSET {f(np.zeros(3) if i == 0 else offsets_m[i])}")
+        if i == 0:
+            lines.append(f"{ind}\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation")
+        else:
+            lines.append(f"{ind}\tCHANNELS 3 Zrotation Xrotation Yrotation")
+        for c in children[i]:
+            emit(c, depth + 1)
+        if i in LEAVES:
+            d = offsets_m[i]
+            n = np.linalg.norm(d)
+            end = d / n * END_SITE_M if n > 1e-9 else np.array([0.0, END_SITE_M, 0.0])
+            lines.append(f"{ind}\tEnd Site")
+            lines.append(f"{ind}\t{{")
+            lines.append(f"{ind}\t\tOFFSET {f(end)}")
+            lines.append(f"{ind}\t}}")
+        lines.append(f"{ind}}}")
+
+    emit(0, 0)
+    return "\n".join(lines) + "\n"
+
+
+def hierarchy_order() -> list[int]:
+    """Joint indices in the order their channels appear in a MOTION line (depth first)."""
+    out: list[int] = []
+
+    def walk(i):
+        out.append(i)
+        for j in range(24):
+            if SMPL_PARENTS[j] == i:
+                walk(j)
+
+    walk(0)
+    return out
+
+
+def motion_line(pose_aa: np.ndarray, root_pos_m: np.ndarray) -> str:
+    e = np.degrees(rot.rotmat_to_euler(rot.rotvec_to_rotmat(pose_aa), ORDER))  # (24, 3): z, x, y
+    vals = list(root_pos_m)
+    for i in hierarchy_order():
+        vals += list(e[i])
+    return " ".join(f"{v:.6f}" for v in vals) + "\n"
+
+
+class BvhWriter:
+    """Streaming BVH writer; ``write(pose)``, ``flush()``, ``close()``."""
+
+    def __init__(self, path: str | Path, fps: float | None = None) -> None:
+        self.path = Path(path)
+        self.fps = fps
+        self.frames = 0
+        self.skipped = 0
+        self._f = None
+        self._t: list[int] = []
+        self._frames_at = self._time_at = 0
+
+    def _start(self, pose) -> None:
+        aa, J, _ = to_yup(pose)
+        off = rest_offsets(aa, J, pose.scale) * pose.scale
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._f = open(self.path, "w+", encoding="ascii", newline="\n")  # noqa: SIM115 - kept open
+        except OSError as e:
+            raise RecordingError(f"{self.path}: cannot write BVH: {e}") from e
+        self._f.write(hierarchy(off))
+        self._f.write("MOTION\n")
+        self._frames_at = self._f.tell() + len("Frames: ")
+        self._f.write(f"Frames: {0:0{_FRAMES_W}d}\n")
+        self._time_at = self._f.tell() + len("Frame Time: ")
+        self._f.write(f"Frame Time: {self._frame_time():12.8f}\n")
+
+    def _frame_time(self) -> float:
+        if self.fps:
+            return 1.0 / self.fps
+        if len(self._t) >= 2:
+            d = np.diff(np.array(self._t, dtype=np.float64)) * 1e-9
+            d = d[d > 0]
+            if len(d):
+                return float(np.median(d))
+        return 1.0 / 30.0
+
+    def write(self, pose) -> bool:
+        if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
+            self.skipped += 1
+            return False
+        if self._f is None:
+            self._start(pose)
+        aa, J, _ = to_yup(pose)
+        self._f.write(motion_line(aa, J[0]))
+        self.frames += 1
+        if len(self._t) < 1000:
+            self._t.append(int(pose.timestamp_ns))
+        return True
+
+    def flush(self) -> None:
+        if self._f is None:
+            return
+        end = self._f.tell()
+        self._f.seek(self._frames_at)
+        self._f.write(f"{self.frames:0{_FRAMES_W}d}")
+        self._f.seek(self._time_at)
+        self._f.write(f"{self._frame_time():12.8f}")
+        self._f.seek(end)
+        self._f.flush()
+        os.fsync(self._f.fileno())
+
+    def close(self) -> None:
+        if self._f is not None:
+            self.flush()
+            self._f.close()
+            self._f = None
+
+
+class BvhSink(EventSink):
+    kind = "bvh"
+
+    def __init__(self, cfg, path: Path) -> None:
+        super().__init__(cfg.sink_name, max(cfg.queue, 64))  # files want every pose: a deeper queue
+        self.path = path
+        self.fps = cfg.fps
+        self.writer: BvhWriter | None = None
+        self._since_flush = 0
+
+    def _open(self) -> None:
+        self.writer = BvhWriter(self.path, self.fps)
+
+    def _handle(self, pose) -> None:
+        self.writer.write(pose)
+        self._since_flush += 1
+        if self._since_flush >= 60:
+            self.writer.flush()
+            self._since_flush = 0
+
+    def _close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            log.info("BVH %s: %d frames", self.path, self.writer.frames)
+
+    def stats(self) -> dict:
+        w = self.writer
+        return {**super().stats(), "frames": w.frames if w else 0, "skipped_nonfinite": w.skipped if w else 0,
+                "path": str(self.path)}

@@ -1,0 +1,125 @@
+"""VMC protocol sender (OSC over UDP) for VSeeFace, Warudo, VirtualMotionCapture, EVMC4U...
+
+One OSC bundle per pose, in this order (as SlimeVR and other senders do):
+
+- ``/VMC/Ext/T ,f`` time in seconds (the pose's capture time);
+- ``/VMC/Ext/OK ,iiii`` loaded=1, calibration state=3 (done), calibration
+  mode=0 (normal), tracking (1 = tracking, 0 = lost) — the v2.7 form; older
+  receivers read the first int only;
+- ``/VMC/Ext/Root/Pos ,sfffffff "root" 0 0 0 0 0 0 1`` (the avatar root stays put);
+- ``/VMC/Ext/Bone/Pos ,sfffffff <HumanBodyBones name> px py pz qx qy qz qw`` for
+  each of the 22 SMPL joints that have a Unity bone (all but the two hand ends),
+  local to the parent bone.
+
+Basis change SMPL → Unity: SMPL is right-handed (y up, facing +z, the
+person's left at +x); a Unity humanoid is left-handed (y up, facing +z, x to
+its right, so its left at -x). The change is the mirror M = diag(-1, 1, 1):
+positions ``(x, y, z) → (-x, y, z)`` and rotations ``R → M R M``, i.e.
+quaternions ``(x, y, z, w) → (x, -y, -z, w)``. It is its own inverse and
+keeps the parent/child composition, so local rotations convert one by one.
+Both rest poses are the T-pose facing +z, so SMPL local rotations are the
+humanoid's local rotations from its T-pose. Bone positions are the rest
+offsets from the parent (scaled); Hips carries the pelvis position and the
+global orientation. Poses in a camera frame are first turned to y up.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+
+import numpy as np
+
+from mocapd.daemon.errors import DeviceNotAvailable
+from mocapd.daemon.sinks import EventSink
+from mocapd.drivers.outputs.skeleton import rest_offsets, to_yup
+from mocapd.fitting import rotations as rot
+
+log = logging.getLogger(__name__)
+DEFAULT_PORT = 39539
+
+# SMPL joint index -> Unity HumanBodyBones name
+SMPL_TO_UNITY = {
+    0: "Hips", 1: "LeftUpperLeg", 2: "RightUpperLeg", 3: "Spine", 4: "LeftLowerLeg", 5: "RightLowerLeg",
+    6: "Chest", 7: "LeftFoot", 8: "RightFoot", 9: "UpperChest", 10: "LeftToes", 11: "RightToes",
+    12: "Neck", 13: "LeftShoulder", 14: "RightShoulder", 15: "Head", 16: "LeftUpperArm",
+    17: "RightUpperArm", 18: "LeftLowerArm", 19: "RightLowerArm", 20: "LeftHand", 21: "RightHand",
+}
+MIRROR = np.array([-1.0, 1.0, 1.0])
+
+
+def smpl_quat_to_unity(q: np.ndarray) -> np.ndarray:
+    """(..., 4) xyzw in SMPL axes → Unity axes (mirror x): (x, -y, -z, w)."""
+    return q * np.array([1.0, -1.0, -1.0, 1.0])
+
+
+unity_quat_to_smpl = smpl_quat_to_unity  # the mirror is an involution
+
+
+def vmc_bones(pose) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """[(bone name, position (3,) Unity metres, quaternion (4,) xyzw Unity)] for one BodyPose."""
+    aa, J, _ = to_yup(pose)
+    q = smpl_quat_to_unity(rot.rotvec_to_quat(aa))
+    off = rest_offsets(aa, J, pose.scale) * pose.scale
+    out = []
+    for i, name in SMPL_TO_UNITY.items():
+        pos = J[0] if i == 0 else off[i]
+        out.append((name, pos * MIRROR, q[i]))
+    return out
+
+
+def build_bundle(pose, t_s: float) -> bytes:
+    from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
+    from pythonosc.osc_message_builder import OscMessageBuilder
+
+    def msg(addr, *args):
+        m = OscMessageBuilder(address=addr)
+        for typ, v in args:
+            m.add_arg(v, typ)
+        return m.build()
+
+    b = OscBundleBuilder(IMMEDIATELY)
+    b.add_content(msg("/VMC/Ext/T", ("f", float(t_s))))
+    tracking = 0 if pose.tracking == "lost" else 1
+    b.add_content(msg("/VMC/Ext/OK", ("i", 1), ("i", 3), ("i", 0), ("i", tracking)))
+    b.add_content(msg("/VMC/Ext/Root/Pos", ("s", "root"), *(("f", 0.0),) * 6, ("f", 1.0)))
+    for name, p, q in vmc_bones(pose):
+        b.add_content(msg("/VMC/Ext/Bone/Pos", ("s", name), *(("f", float(v)) for v in (*p, *q))))
+    return b.build().dgram
+
+
+class VmcSink(EventSink):
+    """Sends one VMC bundle per pose to ``host:udp_port`` (default 127.0.0.1:39539)."""
+
+    kind = "vmc"
+
+    def __init__(self, cfg) -> None:
+        super().__init__(cfg.sink_name, cfg.queue)
+        self.addr = (cfg.host, cfg.udp_port or DEFAULT_PORT)
+        self.sock: socket.socket | None = None
+        self.skipped_nonfinite = 0
+        self.bytes_sent = 0
+
+    def _open(self) -> None:
+        try:
+            import pythonosc  # noqa: F401
+        except ImportError as e:
+            raise DeviceNotAvailable("python-osc is not installed") from e
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+
+    def _handle(self, pose) -> None:
+        if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
+            self.skipped_nonfinite += 1  # receivers throw on NaN bones: send nothing for this frame
+            return
+        data = build_bundle(pose, pose.timestamp_ns * 1e-9)
+        self.sock.sendto(data, self.addr)
+        self.bytes_sent += len(data)
+
+    def _close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+    def stats(self) -> dict:
+        return {**super().stats(), "target": f"{self.addr[0]}:{self.addr[1]}", "bytes_sent": self.bytes_sent,
+                "skipped_nonfinite": self.skipped_nonfinite}

@@ -1,0 +1,199 @@
+"""WebSocket JSON pose stream (websockets, asyncio server in its own thread).
+
+Bind ``host:tcp_port`` (default 127.0.0.1:8479). With ``token`` set, a client
+must send it as ``?token=...`` in the URL or as ``Authorization: Bearer ...``;
+others get HTTP 401.
+
+Each client has a single latest-value slot: a pose replaces any pose that
+client has not been sent yet (counted in ``stats()["client_skips"]``), so a
+slow client only ever misses poses; it never delays the others or the sink.
+
+Messages (text frames, JSON; schema ``mocapd.pose/1``; documented in
+docs/architecture.md):
+
+- on connect, ``{"type": "hello", "schema": "mocapd.pose/1", "joints": [24 SMPL
+  names], "parents": [24 ints], "keypoints": [26 Halpe names], "units": {...}}``;
+- per pose, ``{"type": "pose", "schema": "mocapd.pose/1", "seq": int,
+  "timestamp_ns": int, "tracking": "tracking" | "lost" | "reacquired",
+  "frame": "world" | "camera:<name>", "pose": {"pose_aa": [24][3] rad,
+  "betas": [10], "trans_m": [3], "scale": float}, "joints": [24][3] m,
+  "keypoints": [26][3] m}``. Non-finite numbers are sent as null.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import logging
+import math
+import threading
+from http import HTTPStatus
+from urllib.parse import parse_qs, urlsplit
+
+import numpy as np
+
+from mocapd.daemon.errors import DeviceNotAvailable
+from mocapd.daemon.sinks import EventSink
+from mocapd.fitting.types import HALPE_26, SMPL_JOINTS, SMPL_PARENTS
+
+log = logging.getLogger(__name__)
+DEFAULT_PORT = 8479
+SCHEMA = "mocapd.pose/1"
+
+
+def _num(x: float, nd: int = 6):
+    return round(float(x), nd) if math.isfinite(x) else None
+
+
+def _arr(a) -> list:
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim == 1:
+        return [_num(v) for v in a]
+    return [_arr(r) for r in a]
+
+
+def hello_message() -> str:
+    return json.dumps({"type": "hello", "schema": SCHEMA, "joints": list(SMPL_JOINTS),
+                       "parents": SMPL_PARENTS.tolist(), "keypoints": list(HALPE_26),
+                       "units": {"pose_aa": "rad (local axis-angle)", "joints": "m", "keypoints": "m",
+                                 "timestamp_ns": "ns, monotonic clock at capture"}})
+
+
+def pose_message(pose) -> str:
+    return json.dumps({
+        "type": "pose", "schema": SCHEMA, "seq": int(pose.seq), "timestamp_ns": int(pose.timestamp_ns),
+        "tracking": pose.tracking, "frame": pose.frame,
+        "pose": {"pose_aa": _arr(pose.pose_aa), "betas": _arr(pose.betas), "trans_m": _arr(pose.trans_m),
+                 "scale": _num(pose.scale)},
+        "joints": _arr(pose.joints_m), "keypoints": _arr(pose.keypoints_m),
+    }, allow_nan=False)
+
+
+class _Client:
+    def __init__(self) -> None:
+        self.latest: str | None = None
+        self.event = asyncio.Event()
+        self.sent = 0
+        self.skipped = 0
+
+
+class WebSocketSink(EventSink):
+    kind = "websocket"
+
+    def __init__(self, cfg) -> None:
+        super().__init__(cfg.sink_name, cfg.queue)
+        self.host = cfg.host
+        self.port = DEFAULT_PORT if cfg.tcp_port is None else cfg.tcp_port
+        self.token = cfg.token
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._ws_thread: threading.Thread | None = None
+        self._clients: set[_Client] = set()
+        self._stopped: asyncio.Future | None = None
+        self.rejected = 0
+        self.client_skips = 0
+        self.connections = 0
+
+    # ------------------------------------------------------------ server
+    def _authorised(self, request) -> bool:
+        if not self.token:
+            return True
+        q = parse_qs(urlsplit(request.path).query).get("token", [""])[0]
+        auth = request.headers.get("Authorization", "")
+        bearer = auth[7:] if auth.startswith("Bearer ") else ""
+        return any(hmac.compare_digest(x.encode(), self.token.encode()) for x in (q, bearer) if x)
+
+    async def _serve(self, ready: threading.Event, err: list) -> None:
+        from websockets.asyncio.server import serve
+
+        def process_request(connection, request):
+            if not self._authorised(request):
+                self.rejected += 1
+                return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong token\n")
+            return None
+
+        self._stopped = asyncio.get_running_loop().create_future()
+        try:
+            async with serve(self._handler, self.host, self.port, process_request=process_request,
+                             max_queue=4, write_limit=2**16) as server:
+                self.port = server.sockets[0].getsockname()[1]
+                ready.set()
+                await self._stopped
+        except OSError as e:
+            err.append(e)
+            ready.set()
+
+    async def _handler(self, ws) -> None:
+        c = _Client()
+        self._clients.add(c)
+        self.connections += 1
+        try:
+            await ws.send(hello_message())
+            while True:
+                await c.event.wait()
+                c.event.clear()
+                msg, c.latest = c.latest, None
+                if msg is not None:
+                    await ws.send(msg)
+                    c.sent += 1
+        except Exception as e:  # ConnectionClosed and friends: this client is gone, the others go on
+            log.debug("websocket client left: %s", e)
+        finally:
+            self._clients.discard(c)
+
+    def _publish(self, msg: str) -> None:  # runs in the server's loop
+        for c in self._clients:
+            if c.latest is not None:
+                c.skipped += 1
+                self.client_skips += 1
+            c.latest = msg
+            c.event.set()
+
+    # --------------------------------------------------------- EventSink
+    def _open(self) -> None:
+        try:
+            import websockets  # noqa: F401
+        except ImportError as e:
+            raise DeviceNotAvailable("the websockets library is not installed") from e
+        ready, err = threading.Event(), []
+        self._loop = asyncio.new_event_loop()
+
+        def main():
+            asyncio.set_event_loop(self._loop)
+            self._loop.run_until_complete(self._serve(ready, err))
+
+        self._ws_thread = threading.Thread(target=main, name=f"ws-{self.name}", daemon=True)
+        self._ws_thread.start()
+        if not ready.wait(5.0) or err:
+            raise DeviceNotAvailable(f"websocket {self.host}:{self.port}: {err[0] if err else 'start timeout'}")
+        log.info("websocket pose stream on ws://%s:%d", self.host, self.port)
+
+    def _handle(self, pose) -> None:
+        msg = pose_message(pose)
+        self._loop.call_soon_threadsafe(self._publish, msg)
+
+    def _close(self) -> None:
+        loop, fut = self._loop, self._stopped
+        if loop is not None and fut is not None:
+            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(None))
+        if self._ws_thread is not None:
+            self._ws_thread.join(3.0)
+        if loop is not None and not loop.is_running():
+            loop.close()
+        self._loop = None
+
+    def wait_ready(self, timeout: float = 5.0) -> bool:
+        """Block until the server listens (tests, tools)."""
+        import time
+
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.connected:
+                return True
+            time.sleep(0.01)
+        return False
+
+    def stats(self) -> dict:
+        return {**super().stats(), "clients": len(self._clients), "connections": self.connections,
+                "client_skips": self.client_skips, "rejected": self.rejected, "port": self.port}

@@ -1,0 +1,288 @@
+"""VMC over OSC, the WebSocket stream, BVH and AMASS npz."""
+
+import json
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mocapd.daemon.config import OutputConfig
+from mocapd.daemon.sinks import build_sinks
+from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS
+
+sys.path.insert(0, str(Path(__file__).parent))
+from outputs_common import REST_J, fk, make_pose, random_pose_aa  # noqa: E402
+
+UNITY = {"Hips": 0, "LeftUpperLeg": 1, "RightUpperLeg": 2, "Spine": 3, "LeftLowerLeg": 4, "RightLowerLeg": 5,
+         "Chest": 6, "LeftFoot": 7, "RightFoot": 8, "UpperChest": 9, "LeftToes": 10, "RightToes": 11, "Neck": 12,
+         "LeftShoulder": 13, "RightShoulder": 14, "Head": 15, "LeftUpperArm": 16, "RightUpperArm": 17,
+         "LeftLowerArm": 18, "RightLowerArm": 19, "LeftHand": 20, "RightHand": 21}
+
+
+def wait_for(cond, timeout=5.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return False
+
+
+# ----------------------------------------------------------------------- VMC
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    p = s.getsockname()[1]
+    s.close()
+    return p
+
+
+def test_vmc_default_target():
+    (s,) = build_sinks([OutputConfig(kind="vmc")])
+    assert s.addr == ("127.0.0.1", 39539)
+
+
+def test_vmc_bundle_reproduces_smpl_pose():
+    from pythonosc import dispatcher, osc_server
+
+    got: list[tuple] = []
+    d = dispatcher.Dispatcher()
+    d.set_default_handler(lambda addr, *args: got.append((addr, args)))
+    server = osc_server.ThreadingOSCUDPServer(("127.0.0.1", 0), d)
+    port = server.server_address[1]
+    th = threading.Thread(target=server.serve_forever, daemon=True)
+    th.start()
+    rng = np.random.default_rng(3)
+    aa = random_pose_aa(rng)
+    pose = make_pose(aa, trans=(0.1, 0.95, -0.2), scale=1.1, t_ns=1_234_500_000_000)
+    (sink,) = build_sinks([OutputConfig(kind="vmc", udp_port=port)])
+    sink.start()
+    try:
+        sink.submit(pose)
+        assert wait_for(lambda: len(got) >= 25)
+        sink.submit(make_pose(aa, tracking="lost"))
+        assert wait_for(lambda: len(got) >= 50)
+    finally:
+        sink.stop(1.0)
+        server.shutdown()
+        server.server_close()
+    first = got[:25]
+    addrs = [a for a, _ in first]
+    assert addrs[:3] == ["/VMC/Ext/T", "/VMC/Ext/OK", "/VMC/Ext/Root/Pos"]
+    assert addrs[3:] == ["/VMC/Ext/Bone/Pos"] * 22
+    t_args = first[0][1]
+    assert len(t_args) == 1 and isinstance(t_args[0], float) and t_args[0] == pytest.approx(1234.5)
+    ok = first[1][1]
+    assert len(ok) == 4 and all(isinstance(v, int) for v in ok) and ok[0] == 1 and ok[3] == 1
+    assert got[26][1][3] == 0  # the second bundle says tracking lost
+    root = first[2][1]
+    assert root[0] == "root" and len(root) == 8 and all(isinstance(v, float) for v in root[1:])
+    bones = {}
+    for _, args in first[3:]:
+        assert len(args) == 8 and isinstance(args[0], str) and all(isinstance(v, float) for v in args[1:])
+        bones[args[0]] = np.array(args[1:])
+    assert set(bones) == set(UNITY)
+    # undo the documented basis change (mirror x) and compare with the SMPL pose
+    for name, j in UNITY.items():
+        qx, qy, qz, qw = bones[name][3:]
+        R = Rotation.from_quat([qx, -qy, -qz, qw]).as_matrix()
+        np.testing.assert_allclose(R, Rotation.from_rotvec(aa[j]).as_matrix(), atol=2e-6)
+    np.testing.assert_allclose(bones["Hips"][:3] * [-1, 1, 1], pose.joints_m[0], atol=1e-5)
+    # bone positions: the rest offsets, scaled
+    for name, j in UNITY.items():
+        if j:
+            want = 1.1 * (REST_J[j] - REST_J[SMPL_PARENTS[j]])
+            np.testing.assert_allclose(bones[name][:3] * [-1, 1, 1], want, atol=1e-5)
+    # and the FK of the Unity-frame bones reproduces the SMPL joints (mirrored)
+    G, P = {}, {}
+    for name, j in sorted(UNITY.items(), key=lambda kv: kv[1]):
+        q = Rotation.from_quat(bones[name][3:]).as_matrix()
+        if j == 0:
+            G[j], P[j] = q, bones[name][:3]
+        else:
+            p = SMPL_PARENTS[j]
+            G[j], P[j] = G[p] @ q, P[p] + G[p] @ bones[name][:3]
+        np.testing.assert_allclose(P[j] * [-1, 1, 1], pose.joints_m[j], atol=1e-5)
+
+
+def test_vmc_skips_nonfinite():
+    (s,) = build_sinks([OutputConfig(kind="vmc", udp_port=free_udp_port())])
+    s._open()
+    s._handle(make_pose(np.full((24, 3), np.nan)))
+    assert s.skipped_nonfinite == 1 and s.bytes_sent == 0
+    s._close()
+
+
+# ----------------------------------------------------------------- WebSocket
+def ws_sink(**kw):
+    (s,) = build_sinks([OutputConfig(kind="websocket", tcp_port=0, **kw)])
+    s.start()
+    assert s.wait_ready()
+    return s
+
+
+def test_websocket_schema_and_token():
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    s = ws_sink(token="s3cret")
+    try:
+        with pytest.raises(InvalidStatus):
+            connect(f"ws://127.0.0.1:{s.port}/").close()
+        with pytest.raises(InvalidStatus):
+            connect(f"ws://127.0.0.1:{s.port}/?token=wrong").close()
+        with connect(f"ws://127.0.0.1:{s.port}/?token=s3cret") as ws:
+            hello = json.loads(ws.recv(timeout=2))
+            assert hello["type"] == "hello" and hello["joints"] == list(SMPL_JOINTS) and len(hello["keypoints"]) == 26
+            aa = random_pose_aa(np.random.default_rng(0))
+            s.submit(make_pose(aa, t_ns=42, seq=7, tracking="reacquired"))
+            m = json.loads(ws.recv(timeout=2))
+        with connect(f"ws://127.0.0.1:{s.port}/", additional_headers={"Authorization": "Bearer s3cret"}) as ws:
+            assert json.loads(ws.recv(timeout=2))["type"] == "hello"
+    finally:
+        s.stop(1.0)
+    assert m["type"] == "pose" and m["seq"] == 7 and m["timestamp_ns"] == 42 and m["tracking"] == "reacquired"
+    np.testing.assert_allclose(m["pose"]["pose_aa"], aa, atol=1e-6)
+    assert np.array(m["joints"]).shape == (24, 3) and np.array(m["keypoints"]).shape == (26, 3)
+    assert len(m["pose"]["betas"]) == 10 and m["pose"]["scale"] == 1.0
+    assert s.stats()["rejected"] == 2
+    assert s.host == "127.0.0.1"
+
+
+def test_websocket_slow_client_does_not_hold_others():
+    from websockets.sync.client import connect
+
+    s = ws_sink(queue=64)
+    slow = socket.create_connection(("127.0.0.1", s.port))
+    slow.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    slow.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                 b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+    try:
+        with connect(f"ws://127.0.0.1:{s.port}/", max_size=None) as fast:
+            fast.recv(timeout=2)
+            assert wait_for(lambda: s.stats()["clients"] == 2)
+            aa = np.zeros((24, 3))
+            last_seq, n = -1, 600
+            for i in range(n):  # the slow client never reads
+                s.submit(make_pose(aa, seq=i))
+                time.sleep(0.001)
+            end = time.monotonic() + 5
+            while last_seq < n - 1 and time.monotonic() < end:
+                last_seq = json.loads(fast.recv(timeout=2))["seq"]
+            assert last_seq == n - 1  # the fast client got the newest pose
+    finally:
+        slow.close()
+        s.stop(1.0)
+    assert s.stats()["client_skips"] > 0
+
+
+# ----------------------------------------------------------------------- BVH
+def parse_bvh(text: str):
+    """Independent BVH reader: joints (name, parent, offset, channels), frame time, motion rows."""
+    tok = text.split()
+    i, joints, stack = 0, [], []
+    while tok[i] != "MOTION":
+        t = tok[i]
+        if t in ("ROOT", "JOINT"):
+            joints.append({"name": tok[i + 1], "parent": stack[-1] if stack else -1})
+            i += 2
+        elif t == "End":
+            joints.append({"name": "end", "parent": stack[-1], "end": True})
+            i += 2
+        elif t == "{":
+            stack.append(len(joints) - 1)
+            i += 1
+        elif t == "}":
+            stack.pop()
+            i += 1
+        elif t == "OFFSET":
+            joints[stack[-1]]["offset"] = np.array([float(x) for x in tok[i + 1:i + 4]])
+            i += 4
+        elif t == "CHANNELS":
+            n = int(tok[i + 1])
+            joints[stack[-1]]["channels"] = tok[i + 2:i + 2 + n]
+            i += 2 + n
+        else:
+            i += 1
+    n_frames = int(tok[i + 2])
+    ft = float(tok[i + 5])
+    vals = np.array([float(x) for x in tok[i + 6:]])
+    return joints, ft, vals.reshape(n_frames, -1)
+
+
+def bvh_fk(joints, row):
+    k, pos, G = 0, {}, {}
+    for j, jt in enumerate(joints):
+        if jt.get("end"):
+            continue
+        R = np.eye(3)
+        p = jt["offset"].copy()
+        for ch in jt["channels"]:
+            v = row[k]
+            k += 1
+            if ch.endswith("position"):
+                p["XYZ".index(ch[0])] += v
+            else:
+                R = R @ Rotation.from_euler(ch[0].lower(), v, degrees=True).as_matrix()
+        par = jt["parent"]
+        if par < 0:
+            G[j], pos[j] = R, p
+        else:
+            G[j], pos[j] = G[par] @ R, pos[par] + G[par] @ p
+    return {joints[j]["name"]: pos[j] for j in pos}
+
+
+def test_bvh_roundtrip_joint_positions(tmp_path):
+    rng = np.random.default_rng(5)
+    cfg = OutputConfig(kind="bvh", path="walk.bvh")
+    (s,) = build_sinks([cfg], config_dir=tmp_path)
+    poses = [make_pose(random_pose_aa(rng), trans=(0.01 * k, 0.9, 0.02 * k), scale=0.95, t_ns=k * 16_666_667)
+             for k in range(30)]
+    s.start()
+    for p in poses:
+        s.submit(p)
+    s.submit(make_pose(np.full((24, 3), np.nan)))
+    s.stop(2.0)
+    joints, ft, rows = parse_bvh((tmp_path / "walk.bvh").read_text())
+    assert [j["name"] for j in joints if not j.get("end")][0] == "pelvis"
+    assert sum(1 for j in joints if j.get("end")) == 5 and len(rows) == 30
+    assert ft == pytest.approx(1 / 60, rel=1e-4) and s.stats()["skipped_nonfinite"] == 1
+    for p, row in zip(poses, rows, strict=True):
+        got = bvh_fk(joints, row)
+        for j, name in enumerate(SMPL_JOINTS):
+            np.testing.assert_allclose(got[name], p.joints_m[j], atol=2e-5)
+
+
+def test_bvh_header_is_valid_after_each_flush(tmp_path):
+    from mocapd.drivers.outputs.bvh import BvhWriter
+
+    w = BvhWriter(tmp_path / "x.bvh", fps=100)
+    for k in range(3):
+        w.write(make_pose(t_ns=k))
+    w.flush()  # e.g. a crash now: the file is already complete
+    joints, ft, rows = parse_bvh((tmp_path / "x.bvh").read_text())
+    assert len(rows) == 3 and ft == pytest.approx(0.01)
+    w.close()
+
+
+# --------------------------------------------------------------------- AMASS
+def test_amass_npz(tmp_path):
+    rng = np.random.default_rng(9)
+    (s,) = build_sinks([OutputConfig(kind="amass", path=str(tmp_path / "seq.npz"), gender="female")])
+    poses = [make_pose(random_pose_aa(rng), trans=(0, 0.9, 0.01 * k), t_ns=k * 10_000_000) for k in range(50)]
+    s.start()
+    for p in poses:
+        s.submit(p)
+    s.stop(2.0)
+    z = np.load(tmp_path / "seq.npz")
+    assert z["poses"].shape == (50, 72) and z["trans"].shape == (50, 3) and z["betas"].shape == (10,)
+    assert float(z["mocap_framerate"]) == pytest.approx(100.0) and str(z["gender"]) == "female"
+    np.testing.assert_allclose(z["poses"].reshape(50, 24, 3), [p.pose_aa for p in poses])
+    np.testing.assert_allclose(z["trans"], [p.trans_m for p in poses])
+    # the stored poses reproduce the joints with an independent FK
+    np.testing.assert_allclose(fk(z["poses"][7], trans=z["trans"][7]), poses[7].joints_m, atol=1e-9)
