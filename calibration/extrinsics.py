@@ -30,7 +30,13 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 
 from mocapd.calibration.camera import CameraModel
-from mocapd.calibration.intrinsics import Board, BoardDetection, CalibrationError, detect_board, iter_images
+from mocapd.calibration.intrinsics import (
+    Board,
+    BoardDetection,
+    CalibrationError,
+    detect_board,
+    iter_images,
+)
 
 log = logging.getLogger(__name__)
 

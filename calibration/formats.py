@@ -238,7 +238,7 @@ def _camera_from_table(key: str, table: Mapping, source: str) -> CameraModel:
         return CameraModel(name=name, K=K, dist=dist, size_wh=size_wh, R=R, t=t)
     except ConfigError:
         raise
-    except (KeyError, TypeError, ValueError, cv2.error) as e:
+    except (KeyError, IndexError, TypeError, ValueError, cv2.error) as e:
         raise ConfigError(f"{where}: bad camera table: {e}") from e
 
 

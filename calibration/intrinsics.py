@@ -109,9 +109,21 @@ class Board:
                                   value=255)
 
     def render_origin_px(self, px_per_square: int = 80, margin_px: int = 40) -> tuple[float, float, float]:
-        """(x0, y0, px_per_metre): where board point (0, 0) lies in :meth:`render`'s image."""
-        s = px_per_square
-        return margin_px + s - 0.5, margin_px + s - 0.5, s / self.square_m
+        """(x0, y0, px_per_metre): where board point (0, 0) lies in :meth:`render`'s image
+        (a checkerboard's origin is its first inner corner, a ChArUco board's its outer corner)."""
+        o = margin_px + (px_per_square if self.kind == "checkerboard" else 0) - 0.5
+        return o, o, px_per_square / self.square_m
+
+    def render_view(self, camera: CameraModel, R_cam_board: np.ndarray, t_cam_board: np.ndarray,
+                    px_per_square: int = 80, background: int = 128) -> np.ndarray:
+        """A synthetic grey image of the board seen by ``camera`` (pinhole; distortion ignored)."""
+        img = self.render(px_per_square)
+        x0, y0, ppm = self.render_origin_px(px_per_square)
+        M = np.array([[1 / ppm, 0, -x0 / ppm], [0, 1 / ppm, -y0 / ppm], [0, 0, 1.0]])
+        R = np.asarray(R_cam_board, dtype=np.float64)
+        Hb = camera.K @ np.c_[R[:, 0], R[:, 1], np.ravel(t_cam_board)]
+        return cv2.warpPerspective(img, Hb @ M, camera.size_wh, flags=cv2.INTER_AREA,
+                                   borderMode=cv2.BORDER_CONSTANT, borderValue=background)
 
 
 # ------------------------------------------------------------------ detection
@@ -233,13 +245,13 @@ def _progress(it: Iterable, total: int | None, desc: str, enabled: bool):
     return tqdm(it, total=total, desc=desc, unit="img", disable=not sys.stderr.isatty(), leave=False)
 
 
-def detect_all(board: Board, sources: Sequence[str | Path], progress: bool = True, **kw
-               ) -> tuple[list[BoardDetection], list[str]]:
+def detect_all(board: Board, sources: Sequence[str | Path], progress: bool = True, every_s: float = 0.5,
+               **kw) -> tuple[list[BoardDetection], list[str]]:
     """Detect the board in every source: (detections, names of views without a board)."""
     dets: list[BoardDetection] = []
     missed: list[str] = []
     total = sum(1 for s in sources if Path(s).suffix.lower() in IMAGE_SUFFIXES) or None
-    for name, img in _progress(iter_images(sources), total, "detecting board", progress):
+    for name, img in _progress(iter_images(sources, every_s=every_s), total, "detecting board", progress):
         d = detect_board(board, img, name, **kw)
         (dets.append(d) if d is not None else missed.append(name))
     return dets, missed
@@ -295,32 +307,33 @@ def calibrate_from_detections(board: Board, detections: list[BoardDetection], na
     for round_ in range(5):
         if len(dets) < min_views:
             raise CalibrationError(f"only {len(dets)} usable views of the board (need {min_views})")
-        O = [objp[d.ids].astype(np.float32) for d in dets]
-        I = [d.uv.astype(np.float32).reshape(-1, 1, 2) for d in dets]
+        obj_pts = [objp[d.ids].astype(np.float32) for d in dets]
+        img_pts = [d.uv.astype(np.float32).reshape(-1, 1, 2) for d in dets]
         try:
-            rms, K, dist, rv, tv = cv2.calibrateCamera(O, I, size, None, None, flags=flags)
+            rms, K, dist, rv, tv = cv2.calibrateCamera(obj_pts, img_pts, size, None, None, flags=flags)
         except cv2.error as e:
             raise CalibrationError(f"OpenCV calibration failed: {e}") from e
-        per = np.array([view_rms(board, d, K, dist, r, t) for d, r, t in zip(dets, rv, tv)])
+        per = np.array([view_rms(board, d, K, dist, r, t) for d, r, t in zip(dets, rv, tv, strict=False)])
         bad = per > max(reject_floor_px, reject_factor * float(np.median(per)))
         if not bad.any() or len(dets) - bad.sum() < min_views or round_ == 4:
             break
-        rejected += [(d.source, f"RMS {e:.2f} px") for d, e, b in zip(dets, per, bad) if b]
-        dets = [d for d, b in zip(dets, bad) if not b]
+        rejected += [(d.source, f"RMS {e:.2f} px") for d, e, b in zip(dets, per, bad, strict=False) if b]
+        dets = [d for d, b in zip(dets, bad, strict=False) if not b]
     dist = dist.ravel()[:5] if not k3 else dist.ravel()
     cam = CameraModel(name=name, K=K, dist=dist, size_wh=size)
-    return IntrinsicsResult(cam, float(rms), [(d.source, float(e)) for d, e in zip(dets, per)],
+    return IntrinsicsResult(cam, float(rms), [(d.source, float(e)) for d, e in zip(dets, per, strict=False)],
                             rejected, dets, [np.ravel(r) for r in rv], [np.ravel(t) for t in tv])
 
 
 def calibrate_intrinsics(sources: Sequence[str | Path], board: Board, name: str = "cam",
                          progress: bool = True, k3: bool = False, detect_max_side: int = 1000,
-                         png: str | Path | None = None, **kw) -> IntrinsicsResult:
+                         png: str | Path | None = None, every_s: float = 0.5, **kw) -> IntrinsicsResult:
     """Intrinsics of one camera from image files, folders or videos of a board.
 
     Writes a PNG of the detections when ``png`` is given. Raises CalibrationError.
     """
-    dets, missed = detect_all(board, sources, progress=progress, detect_max_side=detect_max_side)
+    dets, missed = detect_all(board, sources, progress=progress, every_s=every_s,
+                              detect_max_side=detect_max_side)
     log.info("board found in %d of %d views", len(dets), len(dets) + len(missed))
     res = calibrate_from_detections(board, dets, name=name, k3=k3, **kw)
     res.rejected = [(m, "no board") for m in missed] + res.rejected
@@ -334,7 +347,7 @@ def save_detections_png(board: Board, res: IntrinsicsResult, path: str | Path, c
     """A contact sheet of the kept views: detected corners (green), reprojections (red), RMS."""
     tiles = []
     objp = board.object_points()
-    for d, (_, rms), rv, tv in zip(res.detections, res.per_view, res.rvecs, res.tvecs):
+    for d, (_, rms), rv, tv in zip(res.detections, res.per_view, res.rvecs, res.tvecs, strict=False):
         if d.thumb is None:
             continue
         t = d.thumb.copy() if d.thumb.ndim == 3 else cv2.cvtColor(d.thumb, cv2.COLOR_GRAY2BGR)

@@ -1,0 +1,241 @@
+"""Camera model, triangulation and calibration files (synthetic; fast)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.calibration.formats import (
+    Z_UP_TO_Y_UP,
+    calibration_from_dict,
+    dumps_toml,
+    import_qca,
+    load_calibration,
+    read_calibration,
+    save_calibration,
+    to_y_up,
+)
+from mocapd.calibration.triangulate import reprojection_error, triangulate, triangulate_frames
+from mocapd.daemon.errors import ConfigError
+
+DIST = np.array([-0.12, 0.08, 0.0012, -0.0008, -0.01])
+
+
+def ring_rig(n=4, radius=3.0, height=1.6, size=(1080, 1920), f=1600.0, dist=DIST):
+    """n cameras on a circle around the origin (y up), all looking at (0, 1, 0)."""
+    cams = []
+    for i, a in enumerate(np.linspace(0, 2 * np.pi, n, endpoint=False) + 0.2):
+        K = np.array([[f, 0, size[0] / 2 - 7.3], [0, f * 1.001, size[1] / 2 + 4.1], [0, 0, 1]])
+        c = CameraModel(f"cam{i + 1:02d}", K, dist, size)
+        cams.append(c.look_at([radius * np.cos(a), height, radius * np.sin(a)], [0, 1.0, 0]))
+    return cams
+
+
+# ------------------------------------------------------------- camera model
+def test_project_undistort_unproject_round_trip():
+    rng = np.random.default_rng(0)
+    cam = ring_rig(1)[0]
+    X = rng.uniform([-0.6, 0.0, -0.6], [0.6, 2.0, 0.6], (200, 3))
+    uv = cam.project(X)
+    Xc = cam.world_to_cam(X)
+    n = cam.undistort_points(uv)
+    np.testing.assert_allclose(n, Xc[:, :2] / Xc[:, 2:], atol=1e-6)
+    np.testing.assert_allclose(cam.cam_to_world(cam.unproject(uv, Xc[:, 2])), X, atol=1e-5)
+    # distortion actually matters here (else the test could not fail)
+    pin = cam.with_intrinsics(dist=np.zeros(5)).project(X)
+    assert np.abs(pin - uv).max() > 5
+
+
+def test_look_at_orientation_and_rvec():
+    cam = CameraModel.from_fov("c", (640, 480), 60).look_at([3, 1, 2], [0, 1, 0])
+    centre = cam.project(np.array([0.0, 1.0, 0.0]))
+    above = cam.project(np.array([0.0, 1.5, 0.0]))
+    np.testing.assert_allclose(centre, [319.5, 239.5], atol=1e-9)
+    assert above[1] < centre[1] - 50  # up in the world is up in the image
+    np.testing.assert_allclose(cam.center_world, [3, 1, 2], atol=1e-12)
+    again = CameraModel.from_rvec("c", cam.K, cam.dist, cam.size_wh, cam.rvec, cam.t)
+    np.testing.assert_allclose(again.R, cam.R, atol=1e-12)
+
+
+def test_scaled_cropped_for_image_size():
+    rng = np.random.default_rng(1)
+    cam = ring_rig(1, size=(1088, 1920))[0]
+    X = rng.uniform([-0.5, 0.2, -0.5], [0.5, 1.8, 0.5], (50, 3))
+    uv = cam.project(X)
+    half = cam.scaled(0.5)
+    assert half.size_wh == (544, 960)
+    np.testing.assert_allclose(half.project(X), (uv + 0.5) * 0.5 - 0.5, atol=1e-6)
+    crop = cam.cropped(100, 50, (800, 1600))
+    np.testing.assert_allclose(crop.project(X), uv - [100, 50], atol=1e-6)
+    assert cam.for_image_size((1088, 1920)) is cam
+    assert cam.for_image_size((544, 960)).size_wh == (544, 960)
+    np.testing.assert_allclose(cam.for_image_size((544, 960)).K, half.K)
+    vid = cam.for_image_size((1080, 1920))  # the Pose2Sim demo's videos: columns cut, K unchanged
+    assert vid.size_wh == (1080, 1920)
+    np.testing.assert_array_equal(vid.K, cam.K)
+    with pytest.raises(ValueError):
+        cam.for_image_size((640, 480))
+
+
+def test_transform_world_keeps_projections():
+    rng = np.random.default_rng(2)
+    cams = ring_rig(3)
+    X = rng.uniform(-1, 1, (20, 3))
+    R = CameraModel.from_fov("x", (2, 2), 60).look_at([1, 2, 3], [0, 0, 0]).R
+    t = np.array([0.3, -1.0, 2.0])
+    for c in cams:
+        c2 = c.transform_world(R, t, scale=2.5)
+        np.testing.assert_allclose(c2.project(2.5 * X @ R.T + t), c.project(X), atol=1e-7)
+
+
+# ------------------------------------------------------------ triangulation
+def _observations(cams, X, noise_px, rng):
+    return np.stack([c.project(X) for c in cams]) + rng.normal(0, noise_px, (len(cams), len(X), 2))
+
+
+def test_triangulate_noise_outlier_view_and_gaps():
+    rng = np.random.default_rng(3)
+    cams = ring_rig(4)
+    X = rng.uniform([-0.4, 0.0, -0.4], [0.4, 1.9, 0.4], (60, 3))
+    uv = _observations(cams, X, 0.7, rng)
+    conf = rng.uniform(0.5, 1.0, (4, 60))
+    uv[2, :10] += rng.uniform(60, 200, (10, 2)) * rng.choice([-1, 1], (10, 2))  # view 2 is wrong for 10 points
+    conf[1, 50:55] = 0.0  # view 1 does not see 5 points
+    uv[3, 55:60] = np.nan  # view 3 neither
+    xyz, c, used = triangulate(cams, uv, conf)
+    err = np.linalg.norm(xyz - X, axis=1)
+    assert err.max() < 0.01, err.max()
+    assert not used[2, :10].any() and used[2, 10:].all()
+    assert not used[1, 50:55].any() and not used[3, 55:60].any()
+    assert used[[0, 1, 3], :10].all()
+    assert np.all((c > 0.5) & (c <= 1.0))
+    # with rejection off the outliers drag the points far away (the test can fail)
+    xyz_bad, _, used_bad = triangulate(cams, uv, conf, max_error_px=1e9)
+    assert used_bad[2, :10].all() and np.linalg.norm(xyz_bad[:10] - X[:10], axis=1).min() > 0.02
+    e = reprojection_error(cams, xyz, uv, used)
+    assert e.shape == (4, 60) and np.nanmax(e) < 4.0 and np.isnan(e[2, :10]).all()
+
+
+def test_triangulate_too_few_views_and_min_views():
+    rng = np.random.default_rng(4)
+    cams = ring_rig(3)
+    X = rng.uniform(-0.3, 0.3, (4, 3)) + [0, 1, 0]
+    uv = _observations(cams, X, 0.3, rng)
+    conf = np.ones((3, 4))
+    conf[1:, 0] = 0  # point 0: one view only
+    conf[2, 1] = 0  # point 1: two views
+    xyz, c, used = triangulate(cams, uv, conf)
+    assert np.isnan(xyz[0]).all() and c[0] == 0 and not used[:, 0].any()
+    assert np.linalg.norm(xyz[1] - X[1]) < 0.01 and used[:, 1].sum() == 2
+    xyz3, c3, _ = triangulate(cams, uv, conf, min_views=3)
+    assert np.isnan(xyz3[1]).all() and c3[1] == 0 and np.isfinite(xyz3[2:]).all()
+
+
+def test_triangulate_frames_shapes():
+    rng = np.random.default_rng(5)
+    cams = ring_rig(4)
+    X = rng.uniform(-0.3, 0.3, (7, 26, 3)) + [0, 1, 0]
+    uv = np.stack([c.project(X) for c in cams])  # (4, 7, 26, 2)
+    xyz, c, used = triangulate_frames(cams, uv, np.ones((4, 7, 26)))
+    assert xyz.shape == (7, 26, 3) and c.shape == (7, 26) and used.shape == (4, 7, 26)
+    np.testing.assert_allclose(xyz, X, atol=1e-6)
+
+
+# ------------------------------------------------------------------- files
+def _assert_same(a: dict, b: dict, atol=1e-12):
+    assert list(a) == list(b)
+    for n in a:
+        ca, cb = a[n], b[n]
+        assert ca.name == cb.name and ca.size_wh == cb.size_wh
+        for k in ("K", "dist", "R", "t"):
+            np.testing.assert_allclose(getattr(ca, k), getattr(cb, k), atol=atol, err_msg=f"{n}.{k}")
+
+
+def test_toml_round_trip_with_metadata_camera_name(tmp_path):
+    cams = ring_rig(3)
+    cams[1] = CameraModel("metadata", cams[1].K, cams[1].dist, cams[1].size_wh, cams[1].R, cams[1].t)
+    cams[2] = CameraModel("left cam #2", cams[2].K, cams[2].dist[:4], cams[2].size_wh, cams[2].R, cams[2].t)
+    p = save_calibration({c.name: c for c in cams}, tmp_path / "calib.toml", {"error": 0.25, "note": "rig A"})
+    back, meta = read_calibration(p)
+    _assert_same({c.name: c for c in cams}, back)
+    assert meta["error"] == 0.25 and meta["note"] == "rig A" and meta["adjusted"] is False
+    assert back["left cam #2"].dist.size == 4
+
+
+def test_reads_pose2sim_style_toml():
+    text = """
+[cam01]
+name = "cam01"
+size = [ 1088.0, 1920.0]
+matrix = [ [ 1681.2, 0.0, 533.0], [ 0.0, 1681.1, 948.1], [ 0.0, 0.0, 1.0]]
+distortions = [ -0.046, 0.14, 0.0006, 0.0007]
+rotation = [ 1.6883, 1.0483, -0.4196]
+translation = [ 0.3211, 0.9563, 2.8907]
+fisheye = false
+
+[metadata]
+adjusted = false
+error = 0.0
+"""
+    import tomllib
+
+    cams, meta = calibration_from_dict(tomllib.loads(text))
+    c = cams["cam01"]
+    assert c.size_wh == (1088, 1920) and c.K[0, 0] == 1681.2 and c.dist.size == 4
+    assert np.isclose(np.linalg.det(c.R), 1.0) and meta == {"adjusted": False, "error": 0.0}
+
+
+def test_bad_files_raise_config_error(tmp_path):
+    (tmp_path / "a.toml").write_text("[cam_0]\nname = 'x'\nmatrix = [[1, 0], [0, 1]]\n")
+    with pytest.raises(ConfigError, match="cam_0"):
+        load_calibration(tmp_path / "a.toml")
+    (tmp_path / "b.toml").write_text("[metadata]\nerror = 1\n")
+    with pytest.raises(ConfigError, match="no camera"):
+        load_calibration(tmp_path / "b.toml")
+    (tmp_path / "c.toml").write_text(dumps_toml(ring_rig(1)).replace("cam_0", "x") + "\n" + dumps_toml(ring_rig(1)).split("[metadata]")[0])
+    with pytest.raises(ConfigError, match="twice"):
+        load_calibration(tmp_path / "c.toml")
+    with pytest.raises(ConfigError, match="not found"):
+        load_calibration(tmp_path / "missing.toml")
+
+
+def _qca_xml(cams_zup, subpix=64):
+    """A Qualisys file written the way QTM does (the inverse of import_qca's conventions)."""
+    out = ["<?xml version='1.0'?>", "<calibration><cameras>"]
+    for c in cams_zup:
+        R_c2w_qtm = (np.diag([1.0, -1.0, -1.0]) @ c.R).T  # camera axes (Qualisys: y up, looking down -z)
+        r = [float(v) for v in R_c2w_qtm.T.ravel()]  # r11 r12 r13 = first column
+        C = [float(v) for v in c.center_world * 1000]
+        K = {k: float(v) * subpix for k, v in zip(("fu", "fv", "cu", "cv"), (c.K[0, 0], c.K[1, 1], c.K[0, 2], c.K[1, 2]), strict=False)}
+        d = [float(v) for v in c.dist]
+        w, h = c.size_wh
+        out.append(f'<camera serial="{c.name}" model="none">'
+                   f'<fov_video left="0" top="0" right="{w - 1}" bottom="{h - 1}"/>'
+                   '<transform ' + " ".join(f'r{i}{j}="{r[3 * (i - 1) + j - 1]!r}"' for i in (1, 2, 3) for j in (1, 2, 3))
+                   + f' x="{C[0]!r}" y="{C[1]!r}" z="{C[2]!r}"/>'
+                   f'<intrinsic focalLengthU="{K["fu"]!r}" focalLengthV="{K["fv"]!r}" '
+                   f'centerPointU="{K["cu"]!r}" centerPointV="{K["cv"]!r}" '
+                   f'radialDistortion1="{d[0]!r}" radialDistortion2="{d[1]!r}" radialDistortion3="{d[4]!r}" '
+                   f'tangentalDistortion1="{d[2]!r}" tangentalDistortion2="{d[3]!r}" skew="0"/></camera>')
+    out.append("</cameras></calibration>")
+    return "\n".join(out)
+
+
+def test_qca_conventions_synthetic(tmp_path):
+    # a z-up rig: build it y-up and rotate the world
+    cams = [c.transform_world(Z_UP_TO_Y_UP.T) for c in ring_rig(3, size=(1088, 1920))]
+    p = tmp_path / "rig.qca.txt"
+    p.write_text(_qca_xml(cams))
+    got = load_calibration(p)  # by suffix
+    _assert_same({c.name: c for c in cams}, got, atol=1e-9)
+    # back to y-up: the camera centres are 1.6 m high again
+    for c in to_y_up(got).values():
+        assert abs(c.center_world[1] - 1.6) < 1e-9
+
+
+def test_import_qca_rejects_garbage(tmp_path):
+    p = tmp_path / "x.qca.txt"
+    p.write_text("<calibration><cameras><camera serial='a'><transform r11='1'/></camera></cameras></calibration>")
+    with pytest.raises(ConfigError, match="'a'"):
+        import_qca(p)
