@@ -1,0 +1,94 @@
+"""The OpenCV vendor seam: every ``cv2.VideoCapture`` call of mocapd lives here.
+
+Tests replace :data:`VideoCapture` with a fake that behaves like the device
+(unplug, replug, frozen buffers); the drivers above never touch cv2's capture
+API directly.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mocapd.daemon.errors import DeviceIOError, DeviceNotAvailable
+
+#: the class used to open devices and files (replaced by tests)
+VideoCapture = cv2.VideoCapture
+
+
+class Capture:
+    """A thin wrapper of one opened ``VideoCapture``."""
+
+    def __init__(self, cap, what: str):
+        self._cap = cap
+        self.what = what
+
+    def read(self) -> tuple[np.ndarray, float | None, int]:
+        """(image_bgr, device time in ms or None, host monotonic ns after the read).
+
+        Raises DeviceIOError when the read fails (unplugged, timed out, end of file)."""
+        try:
+            ok, img = self._cap.read()
+        except cv2.error as e:
+            raise DeviceIOError(f"{self.what}: read failed: {e}") from e
+        t_ns = time.monotonic_ns()
+        if not ok or img is None:
+            raise DeviceIOError(f"{self.what}: read returned no frame")
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        elif img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+        ts = self._cap.get(cv2.CAP_PROP_POS_MSEC)
+        return img, (float(ts) if ts and ts > 0 else None), t_ns
+
+    def get(self, prop: int) -> float:
+        return float(self._cap.get(prop))
+
+    def set(self, prop: int, value: float) -> bool:
+        return bool(self._cap.set(prop, value))
+
+    def release(self) -> None:
+        self._cap.release()
+
+
+def open_device(device: str | int, *, width: int, height: int, fps: float, fourcc: str,
+                read_timeout_s: float, open_timeout_s: float) -> Capture:
+    """Open a V4L2 device (index or path such as ``/dev/v4l/by-id/...``) with MJPG
+    (or ``fourcc``), the requested size and rate, and a one-frame buffer.
+
+    Raises DeviceNotAvailable when it does not open."""
+    if isinstance(device, str) and device.isdigit():
+        device = int(device)
+    what = f"v4l2 {device}"
+    if isinstance(device, str) and not Path(device).exists():
+        raise DeviceNotAvailable(f"{what}: no such device")
+    params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(open_timeout_s * 1000),
+              cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(read_timeout_s * 1000)]
+    try:
+        cap = VideoCapture(device, cv2.CAP_V4L2, params)
+    except cv2.error as e:
+        raise DeviceNotAvailable(f"{what}: {e}") from e
+    if not cap.isOpened():
+        cap.release()
+        raise DeviceNotAvailable(f"{what}: cannot open (unplugged, busy or no permission)")
+    cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
+    cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
+    cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
+    cap.set(cv2.CAP_PROP_FPS, fps)
+    cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)
+    return Capture(cap, what)
+
+
+def open_file(path: str | Path) -> Capture:
+    """Open a video file. Raises DeviceNotAvailable when it cannot be read."""
+    p = Path(path)
+    if not p.is_file():
+        raise DeviceNotAvailable(f"video {p}: no such file")
+    cap = VideoCapture(str(p))
+    if not cap.isOpened():
+        cap.release()
+        raise DeviceNotAvailable(f"video {p}: cannot be decoded")
+    return Capture(cap, f"video {p.name}")

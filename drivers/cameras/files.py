@@ -1,0 +1,167 @@
+"""Video files (``kind = "video"``) and image folders (``kind = "images"``).
+
+Both play on a timeline ``t0 + pts``: ``t0`` is the host monotonic time of the
+first frame, ``pts`` the frame's time in the file (index / fps). With
+``realtime = true`` a frame is delivered when its time comes (the recorded
+timing); with ``realtime = false`` as fast as the reader asks, still stamped
+on the same timeline, so several files of one take stay in step for the
+frame grouper. ``loop = true`` starts again at the end and keeps the timeline
+running.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mocapd.daemon.errors import DeviceIOError, DeviceNotAvailable
+from mocapd.drivers.cameras import cv2_capture
+from mocapd.drivers.cameras.base import CameraSource, EndOfStream, RawFrame
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+
+
+class _TimelineSource(CameraSource):
+    """Shared pacing of finite sources: subclasses give ``_next_image() -> (img, pts_ns, meta)``
+    and raise EndOfStream at their end (``_rewind()`` starts again). The timeline starts
+    at the first read unless :meth:`set_epoch` put it on a shared one."""
+
+    detect_identical_frames = False  # a file may repeat a frame on purpose
+
+    def __init__(self, cfg, camera_model=None):
+        super().__init__(cfg, camera_model)
+        self._t0: int | None = None
+        self._loop_offset_ns = 0
+        self._last_pts_ns = 0
+        self._pending: RawFrame | None = None
+        self.loops = 0
+
+    def set_epoch(self, epoch_ns: int) -> None:
+        """Put this source on a shared timeline (frame time = ``epoch_ns + pts``); call
+        before the first read. :func:`mocapd.drivers.cameras.sync_timelines` does it
+        for all the sources of one rig, so several files of one take stay in step."""
+        self._t0 = int(epoch_ns)
+
+    def _next_image(self) -> tuple[np.ndarray, int, dict]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _rewind(self) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _frame_period_ns(self) -> int:
+        return int(round(1e9 / self.cfg.fps))
+
+    def _read_internal(self, timeout: float) -> RawFrame | None:
+        if self._pending is None:
+            try:
+                img, pts, meta = self._next_image()
+            except EndOfStream:
+                if not self.cfg.loop:
+                    raise
+                self._loop_offset_ns = self._last_pts_ns + self._frame_period_ns()
+                self.loops += 1
+                self._rewind()
+                img, pts, meta = self._next_image()
+            pts += self._loop_offset_ns
+            self._last_pts_ns = pts
+            if self._t0 is None:
+                self._t0 = time.monotonic_ns() - pts
+            meta = {**meta, "pts_ns": pts}
+            self._pending = RawFrame(img, self._t0 + pts, None, None, meta)
+        raw = self._pending
+        if self.cfg.realtime:
+            wait = (raw.timestamp_ns - time.monotonic_ns()) / 1e9
+            if wait > timeout:
+                time.sleep(max(0.0, timeout))
+                return None
+            if wait > 0:
+                time.sleep(wait)
+        self._pending = None
+        return raw
+
+
+class VideoFileCamera(_TimelineSource):
+    """A video file decoded by OpenCV; ``path`` is the file."""
+
+    kind = "video"
+
+    def __init__(self, cfg, camera_model=None):
+        super().__init__(cfg, camera_model)
+        self._cap: cv2_capture.Capture | None = None
+        self._index = 0
+        self._fps = cfg.fps
+        self.frame_count: int | None = None
+
+    def _open_internal(self) -> None:
+        if self._cap is not None:
+            return
+        self._cap = cv2_capture.open_file(self.cfg.path)
+        fps = self._cap.get(cv2.CAP_PROP_FPS)
+        self._fps = fps if fps and 0 < fps < 1000 else self.cfg.fps
+        n = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.frame_count = n if n > 0 else None
+        self._index = 0
+
+    def _frame_period_ns(self) -> int:
+        return int(round(1e9 / self._fps))
+
+    def _next_image(self):
+        if self._cap is None:
+            raise DeviceIOError(f"camera {self.name}: not open")
+        try:
+            img, pos_ms, _ = self._cap.read()
+        except DeviceIOError as e:
+            if self._index == 0:
+                raise DeviceIOError(f"camera {self.name}: {self.cfg.path} has no decodable frame") from e
+            raise EndOfStream() from None
+        i = self._index
+        self._index += 1
+        return img, int(round(i * 1e9 / self._fps)), {"index": i, "pos_ms": pos_ms}
+
+    def _rewind(self) -> None:
+        self._close_internal()
+        self._open_internal()
+
+    def _close_internal(self) -> None:
+        cap, self._cap = self._cap, None
+        if cap is not None:
+            cap.release()
+
+
+class ImageFolderCamera(_TimelineSource):
+    """A folder of images in name order, one frame per image at ``fps``."""
+
+    kind = "images"
+
+    def __init__(self, cfg, camera_model=None):
+        super().__init__(cfg, camera_model)
+        self.files: list[Path] = []
+        self._index = 0
+
+    def _open_internal(self) -> None:
+        folder = Path(self.cfg.path)
+        if not folder.is_dir():
+            raise DeviceNotAvailable(f"camera {self.name}: image folder {folder} does not exist")
+        self.files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not self.files:
+            raise DeviceNotAvailable(f"camera {self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
+
+    def _next_image(self):
+        if self._index >= len(self.files):
+            raise EndOfStream()
+        i = self._index
+        p = self.files[i]
+        self._index += 1
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if img is None:
+            raise DeviceIOError(f"camera {self.name}: cannot decode {p}")
+        return img, int(round(i * 1e9 / self.cfg.fps)), {"index": i, "file": p.name}
+
+    def _rewind(self) -> None:
+        self._index = 0
+
+    def _close_internal(self) -> None:
+        pass

@@ -1,0 +1,122 @@
+"""MCAP replay as an ordinary camera (``kind = "mcap"``).
+
+Reads the recorder's ``/<name>/image`` topic (or ``topic``) of ``path`` in file
+order, with the depth frames of ``/<name>/depth`` when they are there, and the
+camera's calibration from ``/calibration`` unless the rig gives one. Frame
+times keep the recording's spacing: ``pts`` = recorded time − the recording's
+start, on the shared file timeline (see ``files._TimelineSource``), so the
+cameras of one recording stay in step. A truncated recording plays up to its
+last whole chunk and logs what was lost once.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mocapd.daemon.errors import DeviceNotAvailable, RecordingError
+from mocapd.drivers.cameras.base import EndOfStream
+from mocapd.drivers.cameras.files import _TimelineSource
+from mocapd.drivers.recording import (
+    TOPIC_CALIBRATION,
+    decode_calibration,
+    decode_image,
+    depth_topic,
+    image_topic,
+    iter_recording,
+    payload_ns,
+)
+
+log = logging.getLogger("mocapd.cameras")
+
+
+class McapCamera(_TimelineSource):
+    """One camera of a recording."""
+
+    kind = "mcap"
+
+    def __init__(self, cfg, camera_model=None):
+        super().__init__(cfg, camera_model)
+        self.topic = cfg.topic or image_topic(cfg.name)
+        self._depth_topic = depth_topic(self.topic.strip("/").split("/")[0])
+        self._scan = None
+        self._it = None
+        self._peek = None
+        self._start_ns: int | None = None
+        self._period_ns = int(round(1e9 / cfg.fps))
+        self._last_rec_ns: int | None = None
+        self._pending_depth: np.ndarray | None = None
+
+    def _open_internal(self) -> None:
+        if self._it is not None:
+            return
+        p = Path(self.cfg.path)
+        if not p.is_file():
+            raise DeviceNotAvailable(f"camera {self.name}: recording {p} does not exist")
+        self._scan = iter_recording(p, topics={self.topic, self._depth_topic, TOPIC_CALIBRATION})
+        try:
+            self._it = iter(self._scan)
+            self._peek = next(self._it, None)
+        except RecordingError as e:
+            raise DeviceNotAvailable(f"camera {self.name}: {e}") from e
+        meta = self._scan.report.metadata.get("mocapd", {})
+        if "start_monotonic_ns" in meta:
+            self._start_ns = int(meta["start_monotonic_ns"])
+
+    def _next_msg(self):
+        m, self._peek = self._peek, (next(self._it, None) if self._it is not None else None)
+        return m
+
+    def _next_image(self):
+        while True:
+            m = self._next_msg()
+            if m is None:
+                rep = self._scan.report if self._scan is not None else None
+                if rep is not None and not rep.complete and self.loops == 0:
+                    log.warning("camera %s: recording %s ends early (%s); lost %d bytes", self.name,
+                                self.cfg.path, rep.error, rep.lost_bytes)
+                raise EndOfStream()
+            if m.topic == TOPIC_CALIBRATION:
+                cams = decode_calibration(m.payload)
+                name = self.topic.strip("/").split("/")[0]
+                if self._given_model is None and name in cams:
+                    self._device_model = cams[name]
+                continue
+            if m.topic != self.topic:
+                continue
+            img = decode_image(m.payload)
+            t_rec = payload_ns(m.payload, m.log_time_ns)
+            depth = None
+            nxt = self._peek
+            if nxt is not None and nxt.topic == self._depth_topic and payload_ns(nxt.payload, 0) == t_rec:
+                self._next_msg()
+                mm = decode_image(nxt.payload, cv2.IMREAD_UNCHANGED)
+                if mm.shape[:2] == img.shape[:2]:
+                    depth = mm.astype(np.float32) * 1e-3
+            if self._start_ns is None:
+                self._start_ns = t_rec
+            self._last_rec_ns = t_rec
+            self._pending_depth = depth
+            return img, t_rec - self._start_ns, {"recorded_ts_ns": t_rec, "recorded_seq": m.payload.get("seq")}
+
+    def _read_internal(self, timeout: float):
+        raw = super()._read_internal(timeout)
+        depth = getattr(self, "_pending_depth", None)
+        if raw is not None and depth is not None:
+            raw = raw._replace(depth_m=depth)
+            self._pending_depth = None
+        return raw
+
+    def _frame_period_ns(self) -> int:
+        return self._period_ns
+
+    def _rewind(self) -> None:
+        self._it = None
+        self._open_internal()
+
+    def _close_internal(self) -> None:
+        self._it = None
+        self._peek = None

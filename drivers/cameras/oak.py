@@ -1,0 +1,183 @@
+"""Luxonis OAK cameras through the depthai v3 API (``kind = "oak"``).
+
+Every depthai call of mocapd is in this module (the vendor seam; tests put a
+fake ``depthai`` module with the v3 shape in ``sys.modules``). The pipeline:
+
+- a ``Camera`` node on ``CAM_A`` (colour), ``build()`` then
+  ``requestOutput((w, h), BGR888i, fps=...)`` and a small non-blocking output
+  queue (``createOutputQueue(maxSize=2, blocking=False)``, read with
+  ``tryGet`` and a bounded ``get(timeout)``);
+- with ``depth = true``: two ``Camera`` nodes on ``CAM_B`` / ``CAM_C`` into a
+  ``StereoDepth`` aligned to ``CAM_A`` at the colour size; each colour frame
+  carries the nearest depth frame (uint16 mm → ``Frame.depth_m`` float32 m);
+- intrinsics and distortion from ``device.readCalibration()`` at the output
+  size (used unless the rig calibration gives this camera);
+- ``ImgFrame.getTimestamp()`` is on depthai's host clock (``dai.Clock``);
+  the offset to ``time.monotonic_ns()`` is measured at start-up, so frame
+  times are host monotonic ns;
+- an X_LINK error (or any depthai runtime error) while reading is a device
+  failure: the base class closes the pipeline and rebuilds it with back-off.
+"""
+
+from __future__ import annotations
+
+import datetime
+import logging
+import time
+from collections import deque
+
+import numpy as np
+
+from mocapd.daemon.errors import DeviceIOError, DeviceNotAvailable
+from mocapd.drivers.cameras.base import CameraSource, RawFrame
+
+log = logging.getLogger("mocapd.cameras")
+
+STEREO_SIZE = (640, 400)
+
+
+def _import_depthai():
+    try:
+        import depthai
+    except ImportError as e:
+        raise DeviceNotAvailable(f"the depthai library is not installed ({e}); pip install depthai") from e
+    return depthai
+
+
+def timedelta_to_ns(td: datetime.timedelta) -> int:
+    """A depthai timestamp (timedelta) as integer ns, without float rounding."""
+    return ((td.days * 86400 + td.seconds) * 1_000_000 + td.microseconds) * 1000
+
+
+class OakCamera(CameraSource):
+    """An OAK device: ``device`` is its MXID / IP (default: the first one found)."""
+
+    kind = "oak"
+
+    def __init__(self, cfg, camera_model=None):
+        super().__init__(cfg, camera_model)
+        self._dai = None
+        self._device = None
+        self._pipeline = None
+        self._q_color = None
+        self._q_depth = None
+        self._depth_buf: deque = deque(maxlen=4)
+        self._offset_ns = 0
+        self.builds = 0
+
+    # ------------------------------------------------------------- open
+    def _open_internal(self) -> None:
+        dai = self._dai = _import_depthai()
+        c = self.cfg
+        try:
+            self._device = dai.Device(str(c.device)) if c.device not in (None, "") else dai.Device()
+        except RuntimeError as e:
+            raise DeviceNotAvailable(f"oak {c.device or '(any)'}: {e}") from e
+        try:
+            self._build(dai)
+        except RuntimeError as e:
+            raise DeviceIOError(f"oak {self.name}: pipeline did not start: {e}") from e
+
+    def _build(self, dai) -> None:
+        c = self.cfg
+        size = (c.width, c.height)
+        p = self._pipeline = dai.Pipeline(self._device)
+        cam = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_A)
+        self._q_color = cam.requestOutput(size, dai.ImgFrame.Type.BGR888i, fps=c.fps).createOutputQueue(
+            maxSize=2, blocking=False)
+        self._q_depth = None
+        if c.depth:
+            left = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_B)
+            right = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_C)
+            stereo = p.create(dai.node.StereoDepth).build(
+                left.requestOutput(STEREO_SIZE, fps=c.fps), right.requestOutput(STEREO_SIZE, fps=c.fps))
+            stereo.setDepthAlign(dai.CameraBoardSocket.CAM_A)
+            stereo.setOutputSize(c.width, c.height)
+            self._q_depth = stereo.depth.createOutputQueue(maxSize=4, blocking=False)
+        if self._given_model is None:
+            self._device_model = self._read_model(self._device.readCalibration(), dai)
+        p.start()
+        self.builds += 1
+        self._offset_ns = time.monotonic_ns() - timedelta_to_ns(dai.Clock.now())
+        self._depth_buf.clear()
+
+    def _read_model(self, calib, dai):
+        from mocapd.calibration.camera import CameraModel
+
+        c = self.cfg
+        K = np.asarray(calib.getCameraIntrinsics(dai.CameraBoardSocket.CAM_A, c.width, c.height), float)
+        dist = np.asarray(calib.getDistortionCoefficients(dai.CameraBoardSocket.CAM_A), float).ravel()
+        if dist.size not in (4, 5, 8, 12, 14):
+            dist = np.resize(dist, 14) if dist.size > 14 else np.concatenate([dist, np.zeros(14 - dist.size)])
+        if c.rotate:
+            log.warning("camera %s: rotate=%d with the device calibration; give a rig calibration for "
+                        "the rotated image", self.name, c.rotate)
+        return CameraModel(self.name, K, dist, (c.width, c.height))
+
+    # ------------------------------------------------------------- read
+    def _read_internal(self, timeout: float) -> RawFrame | None:
+        dai = self._dai
+        if self._q_color is None:
+            raise DeviceIOError(f"oak {self.name}: not open")
+        try:
+            msg = self._newest(self._q_color)
+            if msg is None:
+                msg = self._q_color.get(datetime.timedelta(seconds=max(0.0, timeout)))
+                if msg is None:
+                    return None
+            img = msg.getCvFrame()
+            ts_ns = timedelta_to_ns(msg.getTimestamp()) + self._offset_ns
+            depth = self._depth_for(ts_ns) if self._q_depth is not None else None
+        except (dai.XLinkError, RuntimeError) as e:
+            raise DeviceIOError(f"oak {self.name}: X_LINK error: {e}") from e
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, axis=2)
+        seq = msg.getSequenceNum()
+        meta = {"device_seq": seq, "device_ts_ns": ts_ns}
+        if depth is not None and depth.shape != img.shape[:2]:
+            import cv2
+
+            depth = cv2.resize(depth, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST)
+        return RawFrame(np.ascontiguousarray(img), ts_ns, seq, depth, meta)
+
+    @staticmethod
+    def _newest(q):
+        last = None
+        while True:
+            m = q.tryGet()
+            if m is None:
+                return last
+            last = m
+
+    def _depth_for(self, ts_ns: int) -> np.ndarray | None:
+        """The depth frame nearest the colour time (within one frame period)."""
+        period = 1e9 / self.cfg.fps
+        while True:
+            m = self._q_depth.tryGet()
+            if m is None:
+                break
+            self._depth_buf.append((timedelta_to_ns(m.getTimestamp()) + self._offset_ns, m))
+        if not self._depth_buf or max(t for t, _ in self._depth_buf) < ts_ns - period / 2:
+            m = self._q_depth.get(datetime.timedelta(seconds=period / 1e9))
+            if m is not None:
+                self._depth_buf.append((timedelta_to_ns(m.getTimestamp()) + self._offset_ns, m))
+        if not self._depth_buf:
+            return None
+        t, m = min(self._depth_buf, key=lambda tm: abs(tm[0] - ts_ns))
+        if abs(t - ts_ns) > period:
+            return None
+        mm = np.asarray(m.getFrame())
+        return (mm.astype(np.float32) * 1e-3).reshape(mm.shape[:2])
+
+    # ------------------------------------------------------------ close
+    def _close_internal(self) -> None:
+        p, self._pipeline = self._pipeline, None
+        d, self._device = self._device, None
+        self._q_color = self._q_depth = None
+        for what, fn in (("pipeline", getattr(p, "stop", None)), ("device", getattr(d, "close", None))):
+            if fn is None:
+                continue
+            try:
+                fn()
+            except Exception as e:  # noqa: BLE001 - release must not raise
+                log.debug("oak %s: %s close: %s", self.name, what, e)

@@ -1,0 +1,109 @@
+"""V4L2 webcams through OpenCV (``kind = "v4l2"``).
+
+A grabber thread per camera reads the device continuously (one-frame device
+buffer, MJPG) and keeps only the newest frame in a single slot, so ``read``
+returns the latest image with bounded latency and honours its timeout even
+though ``VideoCapture.read`` blocks. The kernel's buffer timestamp
+(``CAP_PROP_POS_MSEC``, CLOCK_MONOTONIC on Linux) is the capture time when it
+is on the host monotonic clock; a timestamp that stops moving while ``read``
+keeps returning True is a frozen device and counts as stale (see base).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from mocapd.daemon.errors import DeviceIOError
+from mocapd.drivers.cameras import cv2_capture
+from mocapd.drivers.cameras.base import CameraSource, RawFrame
+
+log = logging.getLogger("mocapd.cameras")
+
+
+def device_ms_to_monotonic_ns(device_ms: float | None, host_ns: int, max_skew_s: float = 1.0) -> int:
+    """The capture time: the kernel buffer time when it is on the host monotonic
+    clock (within ``max_skew_s`` of the read), else the host time of the read."""
+    if device_ms is None:
+        return host_ns
+    dev_ns = int(round(device_ms * 1e6))
+    if 0 <= host_ns - dev_ns <= max_skew_s * 1e9:
+        return dev_ns
+    return host_ns
+
+
+class _Grabber:
+    """One capture and the thread that drains it into a single latest-frame slot."""
+
+    def __init__(self, cap: cv2_capture.Capture, name: str):
+        self.cap = cap
+        self.cond = threading.Condition()
+        self.latest: RawFrame | None = None
+        self.error: str | None = None
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name=f"v4l2-{name}", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        n = 0
+        while not self.stop.is_set():
+            try:
+                img, dev_ms, t_ns = self.cap.read()
+            except DeviceIOError as e:
+                with self.cond:
+                    self.error = str(e)
+                    self.cond.notify_all()
+                return
+            n += 1
+            raw = RawFrame(img, device_ms_to_monotonic_ns(dev_ms, t_ns), dev_ms, None,
+                           {"device_ts_ms": dev_ms, "grab_index": n})
+            with self.cond:
+                self.latest = raw
+                self.cond.notify_all()
+
+    def take(self, timeout: float) -> RawFrame | None:
+        with self.cond:
+            self.cond.wait_for(lambda: self.latest is not None or self.error is not None, timeout)
+            if self.latest is not None:
+                raw, self.latest = self.latest, None
+                return raw
+            if self.error is not None:
+                raise DeviceIOError(self.error)
+            return None
+
+    def shutdown(self, join_s: float) -> bool:
+        """Stop the thread; release the capture once it has stopped. False = thread hung."""
+        self.stop.set()
+        self.thread.join(join_s)
+        if self.thread.is_alive():
+            return False
+        self.cap.release()
+        return True
+
+
+class V4L2Camera(CameraSource):
+    """A webcam: ``device`` is an index or a ``/dev/v4l/by-id/...`` path (default 0)."""
+
+    kind = "v4l2"
+
+    def __init__(self, cfg, camera_model=None):
+        super().__init__(cfg, camera_model)
+        self._grabber: _Grabber | None = None
+
+    def _open_internal(self) -> None:
+        c = self.cfg
+        cap = cv2_capture.open_device(0 if c.device is None else c.device, width=c.width, height=c.height,
+                                      fps=c.fps, fourcc=c.fourcc, read_timeout_s=c.read_timeout_s,
+                                      open_timeout_s=c.open_timeout_s)
+        self._grabber = _Grabber(cap, self.name)
+
+    def _read_internal(self, timeout: float) -> RawFrame | None:
+        if self._grabber is None:
+            raise DeviceIOError(f"camera {self.name}: not open")
+        return self._grabber.take(timeout)
+
+    def _close_internal(self) -> None:
+        g, self._grabber = self._grabber, None
+        if g is not None and not g.shutdown(self.cfg.read_timeout_s + 0.5):
+            log.warning("camera %s: grabber thread did not stop (driver hung); capture left to the OS",
+                        self.name)

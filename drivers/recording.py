@@ -1,0 +1,710 @@
+"""MCAP recordings: frames, calibration, keypoints and poses, readable after a crash.
+
+Writing (:class:`McapRecorder`): one MCAP file per session, written with the
+``mcap`` library, zstd chunks capped by ``chunk_bytes`` *and* by
+``chunk_seconds`` (a background flusher closes a chunk that has been open that
+long, even when no more messages come), so a crash loses at most about one
+``chunk_seconds`` of data. Messages are JSON with JSON schemas so the file
+opens in Foxglove:
+
+========================  ============================  ==========================
+topic                     schema                        payload
+========================  ============================  ==========================
+``/<camera>/image``       ``foxglove.CompressedImage``  JPEG frame (+ ``seq``)
+``/<camera>/depth``       ``foxglove.CompressedImage``  16-bit PNG, millimetres
+``/<camera>/calibration`` ``foxglove.CameraCalibration`` K, D, P of the camera
+``/calibration``          ``mocapd.Calibration``        every camera, with R, t
+``/<camera>/keypoints``   ``mocapd.Keypoints2p5D``      uv, rel. depth, conf
+``/keypoints3d``          ``mocapd.Keypoints3D``        xyz (m), conf, views
+``/pose``                 ``mocapd.SmplPose``           SMPL pose, shape, joints
+``/skeleton``             ``foxglove.FrameTransforms``  one transform per joint
+========================  ============================  ==========================
+
+Every project payload carries a ``kind`` string (plain data, never a class
+path). Message times (log and publish time, and each payload's timestamp) are
+the capture times: host ``time.monotonic_ns()``; the ``mocapd`` metadata
+record holds the wall-clock time of the start for tools that want dates.
+
+Reading (:func:`read_recording`, :func:`iter_recording`) walks the file record
+by record and stops at the first incomplete or corrupt record, so a file cut
+short by a crash replays up to its last whole chunk; ``lost_bytes`` says how
+much was left unread and ``lost_messages`` how many whole messages the partial
+chunk held (a lower bound).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import logging
+import struct
+import threading
+import time
+import warnings
+import zlib
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import cv2
+import numpy as np
+
+from mocapd.daemon.errors import RecordingError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.daemon.config import RecordingConfig
+    from mocapd.drivers.frame import Frame
+    from mocapd.fitting.types import BodyPose, Keypoints2p5D, Keypoints3D
+
+log = logging.getLogger("mocapd.recording")
+
+MAGIC = b"\x89MCAP0\r\n"
+TOPIC_CALIBRATION = "/calibration"
+TOPIC_KEYPOINTS3D = "/keypoints3d"
+TOPIC_POSE = "/pose"
+TOPIC_SKELETON = "/skeleton"
+
+
+def image_topic(camera: str) -> str:
+    return f"/{camera}/image"
+
+
+def depth_topic(camera: str) -> str:
+    return f"/{camera}/depth"
+
+
+def keypoints_topic(camera: str) -> str:
+    return f"/{camera}/keypoints"
+
+
+def camera_info_topic(camera: str) -> str:
+    return f"/{camera}/calibration"
+
+
+def skeleton_topic(pose_topic: str) -> str:
+    return TOPIC_SKELETON if pose_topic == TOPIC_POSE else f"{pose_topic}/skeleton"
+
+
+# ------------------------------------------------------------------- schemas
+_TIME = {"type": "object", "title": "time", "properties": {
+    "sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
+_NUMS = {"type": "array", "items": {"type": ["number", "null"]}}
+
+
+def _nested(depth: int) -> dict:
+    s: dict = {"type": ["number", "null"]}
+    for _ in range(depth):
+        s = {"type": "array", "items": s}
+    return s
+
+
+def _kind(k: str) -> dict:
+    return {"type": "string", "const": k}
+
+
+SCHEMAS: dict[str, dict] = {
+    # Foxglove's own schemas (the fields Foxglove reads; extra fields are allowed)
+    "foxglove.CompressedImage": {
+        "title": "foxglove.CompressedImage", "description": "A compressed image", "type": "object",
+        "properties": {
+            "timestamp": _TIME, "frame_id": {"type": "string"},
+            "data": {"type": "string", "contentEncoding": "base64"}, "format": {"type": "string"},
+            "seq": {"type": "integer"}}},
+    "foxglove.CameraCalibration": {
+        "title": "foxglove.CameraCalibration", "description": "Camera calibration parameters", "type": "object",
+        "properties": {
+            "timestamp": _TIME, "frame_id": {"type": "string"}, "width": {"type": "integer", "minimum": 0},
+            "height": {"type": "integer", "minimum": 0}, "distortion_model": {"type": "string"},
+            "D": {"type": "array", "items": {"type": "number"}},
+            "K": {"type": "array", "items": {"type": "number"}, "minItems": 9, "maxItems": 9},
+            "R": {"type": "array", "items": {"type": "number"}, "minItems": 9, "maxItems": 9},
+            "P": {"type": "array", "items": {"type": "number"}, "minItems": 12, "maxItems": 12}}},
+    "foxglove.FrameTransforms": {
+        "title": "foxglove.FrameTransforms", "description": "An array of FrameTransform messages", "type": "object",
+        "properties": {"transforms": {"type": "array", "items": {
+            "title": "foxglove.FrameTransform", "type": "object", "properties": {
+                "timestamp": _TIME, "parent_frame_id": {"type": "string"}, "child_frame_id": {"type": "string"},
+                "translation": {"title": "foxglove.Vector3", "type": "object", "properties": {
+                    k: {"type": "number"} for k in "xyz"}},
+                "rotation": {"title": "foxglove.Quaternion", "type": "object", "properties": {
+                    k: {"type": "number"} for k in "xyzw"}}}}}}},
+    # the project's schemas
+    "mocapd.Calibration": {
+        "title": "mocapd.Calibration", "type": "object",
+        "description": "Camera rig: K (3x3 px), dist (OpenCV), R, t world->camera (m), size [w, h]",
+        "properties": {"kind": _kind("mocapd.calibration"), "cameras": {"type": "array", "items": {
+            "type": "object", "properties": {
+                "name": {"type": "string"}, "size": {"type": "array", "items": {"type": "integer"}},
+                "K": _nested(2), "dist": _NUMS, "R": _nested(2), "t": _NUMS}}}}},
+    "mocapd.Keypoints2p5D": {
+        "title": "mocapd.Keypoints2p5D", "type": "object",
+        "description": "26 Halpe keypoints of one camera: uv_px (26x2), rel_depth (26), conf (26)",
+        "properties": {"kind": _kind("mocapd.keypoints2p5d"), "timestamp": _TIME, "timestamp_ns": {"type": "integer"},
+                       "camera": {"type": "string"}, "seq": {"type": "integer"}, "uv_px": _nested(2),
+                       "rel_depth": _NUMS, "conf": _NUMS, "world_m": _nested(2), "presence": {"type": "number"}}},
+    "mocapd.Keypoints3D": {
+        "title": "mocapd.Keypoints3D", "type": "object",
+        "description": "26 Halpe keypoints in metres in `frame`, conf (26), per-view uv (C x 26 x 2)",
+        "properties": {"kind": _kind("mocapd.keypoints3d"), "timestamp": _TIME, "timestamp_ns": {"type": "integer"},
+                       "frame": {"type": "string"}, "seq": {"type": "integer"}, "xyz_m": _nested(2), "conf": _NUMS,
+                       "cameras": {"type": "array", "items": {"type": "string"}}, "uv_px": _nested(3),
+                       "uv_conf": _nested(2)}},
+    "mocapd.SmplPose": {
+        "title": "mocapd.SmplPose", "type": "object",
+        "description": "SMPL-layout pose: pose_aa (24x3 rad, local axis-angle), betas (10), trans_m (3), scale",
+        "properties": {"kind": _kind("mocapd.smpl_pose"), "timestamp": _TIME, "timestamp_ns": {"type": "integer"},
+                       "frame": {"type": "string"}, "seq": {"type": "integer"}, "tracking": {"type": "string"},
+                       "pose_aa": _nested(2), "betas": _NUMS, "trans_m": _NUMS, "scale": {"type": "number"},
+                       "joints_m": _nested(2), "keypoints_m": _nested(2)}},
+}
+
+
+# ----------------------------------------------------------------- encoding
+def _time(ns: int) -> dict:
+    ns = max(0, int(ns))
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+def _arr(a) -> Any:
+    """numpy → nested lists, non-finite values as null (JSON has no NaN)."""
+    if a is None:
+        return None
+    a = np.asarray(a, dtype=np.float64)
+    out = a.tolist()
+    if np.isfinite(a).all():
+        return out
+
+    def fix(x):
+        if isinstance(x, list):
+            return [fix(v) for v in x]
+        return x if np.isfinite(x) else None
+
+    return fix(out)
+
+
+def _np(x, shape=None) -> np.ndarray:
+    """JSON lists (null = NaN) → float64 array."""
+    a = np.array(x, dtype=np.float64) if x is not None else None
+    if a is not None and shape is not None:
+        a = a.reshape(shape)
+    return a
+
+
+def calibration_payload(cams: dict[str, CameraModel]) -> dict:
+    return {"kind": "mocapd.calibration", "cameras": [
+        {"name": n, "size": list(c.size_wh), "K": _arr(c.K), "dist": _arr(c.dist), "R": _arr(c.R), "t": _arr(c.t)}
+        for n, c in cams.items()]}
+
+
+def camera_info_payload(c: CameraModel, ts_ns: int) -> dict:
+    d = list(map(float, c.dist))
+    model = "plumb_bob" if len(d) <= 5 else "rational_polynomial"
+    d = (d + [0.0] * 5)[:5] if model == "plumb_bob" else (d + [0.0] * 8)[:8]
+    K = c.K.ravel().tolist()
+    P = [K[0], K[1], K[2], 0.0, K[3], K[4], K[5], 0.0, K[6], K[7], K[8], 0.0]
+    return {"timestamp": _time(ts_ns), "frame_id": c.name, "width": c.size_wh[0], "height": c.size_wh[1],
+            "distortion_model": model, "D": d, "K": K, "R": np.eye(3).ravel().tolist(), "P": P}
+
+
+def skeleton_payload(pose: BodyPose, prefix: str = "") -> dict:
+    """foxglove.FrameTransforms of the SMPL kinematic tree: each joint's frame
+    relative to its parent (root relative to ``pose.frame``)."""
+    from scipy.spatial.transform import Rotation
+
+    from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS
+
+    R_local = Rotation.from_rotvec(np.asarray(pose.pose_aa)).as_matrix()
+    R_glob = np.empty_like(R_local)
+    ts = _time(pose.timestamp_ns)
+    out = []
+    for j, p in enumerate(SMPL_PARENTS):
+        if p < 0:
+            R_glob[j] = R_local[j]
+            parent, t = pose.frame, pose.joints_m[0]
+        else:
+            R_glob[j] = R_glob[p] @ R_local[j]
+            parent, t = prefix + SMPL_JOINTS[p], R_glob[p].T @ (pose.joints_m[j] - pose.joints_m[p])
+        q = Rotation.from_matrix(R_local[j]).as_quat()  # x, y, z, w
+        out.append({"timestamp": ts, "parent_frame_id": parent, "child_frame_id": prefix + SMPL_JOINTS[j],
+                    "translation": dict(zip("xyz", map(float, t), strict=True)),
+                    "rotation": dict(zip("xyzw", map(float, q), strict=True))})
+    return {"transforms": out}
+
+
+# ------------------------------------------------------------------- writer
+class McapRecorder:
+    """Write one recording. Thread-safe; lossless (every call is written or raises).
+
+    ``path``: the .mcap file (folders are created). ``cfg``: jpeg quality,
+    chunk caps, whether frames are recorded. Raises RecordingError when the file
+    cannot be written. Use as a context manager or call :meth:`close`.
+    """
+
+    def __init__(self, path: str | Path, cfg: RecordingConfig | None = None, *,
+                 metadata: dict[str, str] | None = None):
+        from mcap.writer import CompressionType, Writer
+
+        from mocapd.daemon.config import RecordingConfig
+
+        self.cfg = cfg or RecordingConfig()
+        self.path = Path(path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as e:
+            raise RecordingError(f"cannot create recording {self.path}: {e}") from e
+        self._w = Writer(self._f, chunk_size=self.cfg.chunk_bytes, compression=CompressionType.ZSTD)
+        self._w.start(profile="", library="mocapd")
+        self.start_monotonic_ns = time.monotonic_ns()
+        meta = {"start_monotonic_ns": str(self.start_monotonic_ns), "start_unix_ns": str(time.time_ns()),
+                "clock": "monotonic", "format": "mocapd-recording-1"}
+        meta.update(metadata or {})
+        self._w.add_metadata("mocapd", meta)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._camera_info: dict[str, CameraModel] = {}
+        self.counts: Counter = Counter()
+        self._lock = threading.Lock()
+        self._pending_since: float | None = None
+        self._closed = False
+        self._stop = threading.Event()
+        self._w.flush()
+        self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
+        self._flusher.start()
+
+    # ----------------------------------------------------------- plumbing
+    def _channel(self, topic: str, schema: str) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            sid = self._schemas.get(schema)
+            if sid is None:
+                sid = self._w.register_schema(schema, "jsonschema", json.dumps(SCHEMAS[schema]).encode())
+                self._schemas[schema] = sid
+            ch = self._w.register_channel(topic, "json", sid)
+            self._channels[topic] = ch
+        return ch
+
+    def _write(self, topic: str, schema: str, payload: dict, t_ns: int) -> None:
+        data = json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+        with self._lock:
+            if self._closed:
+                raise RecordingError(f"recording {self.path} is closed")
+            try:
+                ch = self._channel(topic, schema)
+                self._w.add_message(ch, log_time=int(t_ns), data=data, publish_time=int(t_ns))
+            except OSError as e:
+                raise RecordingError(f"writing {self.path}: {e}") from e
+            self.counts[topic] += 1
+            now = time.monotonic()
+            if self._pending_since is None:
+                self._pending_since = now
+            elif now - self._pending_since >= self.cfg.chunk_seconds:
+                self._flush_locked()
+
+    def _flush_locked(self) -> None:
+        self._w.flush()
+        self._pending_since = None
+
+    def _flush_loop(self) -> None:
+        period = max(0.01, self.cfg.chunk_seconds / 4)
+        while not self._stop.wait(period):
+            with self._lock:
+                if self._closed:
+                    return
+                if self._pending_since is not None and time.monotonic() - self._pending_since >= self.cfg.chunk_seconds:
+                    try:
+                        self._flush_locked()
+                    except OSError as e:  # reported on the next write / close
+                        log.error("recording %s: flush failed: %s", self.path, e)
+
+    # ------------------------------------------------------------- public
+    def write_frame(self, frame: Frame) -> None:
+        """The frame as JPEG on ``/<camera>/image`` (+ depth as 16-bit PNG, + the
+        camera's calibration when it is new). No-op when ``cfg.frames`` is false."""
+        if not self.cfg.frames:
+            return
+        ok, jpg = cv2.imencode(".jpg", frame.image_bgr, [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
+        if not ok:
+            raise RecordingError(f"cannot JPEG-encode a frame of {frame.camera}")
+        ts = frame.timestamp_ns
+        cm = frame.camera_model
+        if cm is not None and self._camera_info.get(frame.camera) is not cm:
+            self._camera_info[frame.camera] = cm
+            self._write(camera_info_topic(frame.camera), "foxglove.CameraCalibration",
+                        camera_info_payload(cm, ts), ts)
+        self._write(image_topic(frame.camera), "foxglove.CompressedImage",
+                    {"timestamp": _time(ts), "frame_id": frame.camera, "format": "jpeg", "seq": frame.seq,
+                     "data": base64.b64encode(jpg.tobytes()).decode("ascii")}, ts)
+        if frame.depth_m is not None:
+            mm = np.clip(np.nan_to_num(frame.depth_m * 1000.0, nan=0.0), 0, 65535).astype(np.uint16)
+            ok, png = cv2.imencode(".png", mm)
+            if ok:
+                self._write(depth_topic(frame.camera), "foxglove.CompressedImage",
+                            {"timestamp": _time(ts), "frame_id": frame.camera, "format": "png", "seq": frame.seq,
+                             "data": base64.b64encode(png.tobytes()).decode("ascii")}, ts)
+
+    def write_calibration(self, cams: dict[str, CameraModel], timestamp_ns: int | None = None) -> None:
+        """The rig on ``/calibration`` and each camera on ``/<camera>/calibration``."""
+        ts = time.monotonic_ns() if timestamp_ns is None else timestamp_ns
+        self._write(TOPIC_CALIBRATION, "mocapd.Calibration", calibration_payload(cams), ts)
+        for name, c in cams.items():
+            self._camera_info[name] = c
+            self._write(camera_info_topic(name), "foxglove.CameraCalibration", camera_info_payload(c, ts), ts)
+
+    def write_keypoints(self, kp: Keypoints2p5D) -> None:
+        self._write(keypoints_topic(kp.camera), "mocapd.Keypoints2p5D", {
+            "kind": "mocapd.keypoints2p5d", "timestamp": _time(kp.timestamp_ns), "timestamp_ns": kp.timestamp_ns,
+            "camera": kp.camera, "seq": kp.seq, "uv_px": _arr(kp.uv_px), "rel_depth": _arr(kp.rel_depth),
+            "conf": _arr(kp.conf), "world_m": _arr(kp.world_m), "presence": float(kp.presence)}, kp.timestamp_ns)
+
+    def write_keypoints3d(self, kp: Keypoints3D) -> None:
+        self._write(TOPIC_KEYPOINTS3D, "mocapd.Keypoints3D", {
+            "kind": "mocapd.keypoints3d", "timestamp": _time(kp.timestamp_ns), "timestamp_ns": kp.timestamp_ns,
+            "frame": kp.frame, "seq": kp.seq, "xyz_m": _arr(kp.xyz_m), "conf": _arr(kp.conf),
+            "cameras": list(kp.cameras), "uv_px": _arr(kp.uv_px), "uv_conf": _arr(kp.uv_conf)}, kp.timestamp_ns)
+
+    def write_pose(self, pose: BodyPose, topic: str = TOPIC_POSE) -> None:
+        """The pose on ``topic`` and its joint frames on the matching skeleton topic."""
+        self._write(topic, "mocapd.SmplPose", {
+            "kind": "mocapd.smpl_pose", "timestamp": _time(pose.timestamp_ns), "timestamp_ns": pose.timestamp_ns,
+            "frame": pose.frame, "seq": pose.seq, "tracking": pose.tracking, "pose_aa": _arr(pose.pose_aa),
+            "betas": _arr(pose.betas), "trans_m": _arr(pose.trans_m), "scale": float(pose.scale),
+            "joints_m": _arr(pose.joints_m), "keypoints_m": _arr(pose.keypoints_m)}, pose.timestamp_ns)
+        if pose.is_finite() and np.isfinite(pose.joints_m).all():
+            prefix = "" if topic == TOPIC_POSE else topic.strip("/").replace("/", "_") + "/"
+            self._write(skeleton_topic(topic), "foxglove.FrameTransforms", skeleton_payload(pose, prefix),
+                        pose.timestamp_ns)
+
+    def flush(self) -> None:
+        """Close the open chunk and push it to the file now."""
+        with self._lock:
+            if not self._closed:
+                self._flush_locked()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Finish the file (summary, footer). Safe to call twice."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._stop.set()
+            try:
+                self._w.finish()
+                self._f.close()
+            except OSError as e:
+                raise RecordingError(f"closing {self.path}: {e}") from e
+
+    def __enter__(self) -> McapRecorder:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if not getattr(self, "_closed", True):
+            warnings.warn(f"recording {self.path} was never closed", ResourceWarning, stacklevel=2)
+
+
+# ------------------------------------------------------------------- reader
+@dataclass(frozen=True)
+class RecordedMessage:
+    topic: str
+    schema: str
+    log_time_ns: int
+    payload: dict
+
+
+@dataclass
+class ScanReport:
+    """How a read went: ``complete`` = the footer was reached; ``lost_bytes``
+    unread at the end; ``lost_messages`` whole messages seen in the partial
+    chunk (a lower bound); ``error`` names what stopped the read early."""
+
+    size_bytes: int = 0
+    read_bytes: int = 0
+    complete: bool = False
+    messages: int = 0
+    lost_messages: int = 0
+    lost_until_ns: int | None = None
+    error: str | None = None
+    metadata: dict[str, dict] = field(default_factory=dict)
+
+    @property
+    def lost_bytes(self) -> int:
+        return self.size_bytes - self.read_bytes
+
+    @property
+    def truncated(self) -> bool:
+        return not self.complete
+
+
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_METADATA = 1, 2, 3, 4, 5, 6, 0x0C
+
+
+def _partial_chunk_messages(body: bytes) -> tuple[int, int | None]:
+    """Whole Message records in the readable start of a cut-off chunk, and its end time."""
+    try:
+        start, end, _usize, _crc, clen = struct.unpack_from("<QQQII", body, 0)
+        off = 32 + clen + 8
+        comp = body[32:32 + clen].decode()
+        data = body[off:]
+        if comp == "zstd":
+            import zstandard
+
+            data = zstandard.ZstdDecompressor().decompressobj().decompress(data)
+        elif comp:
+            return 0, end
+    except Exception:  # noqa: BLE001 - best effort on a broken tail
+        return 0, None
+    n, i = 0, 0
+    while i + 9 <= len(data):
+        op, ln = struct.unpack_from("<BQ", data, i)
+        if i + 9 + ln > len(data):
+            break
+        n += op == _OP_MESSAGE
+        i += 9 + ln
+    return n, end
+
+
+class _Scanner:
+    def __init__(self, path: str | Path, topics: set[str] | None = None):
+        self.path = Path(path)
+        self.topics = topics
+        self.report = ScanReport()
+
+    def __iter__(self) -> Iterator[RecordedMessage]:
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Channel, Message, Metadata, Schema
+        from mcap.stream_reader import breakup_chunk
+        from mcap.records import Chunk
+
+        rep = self.report
+        try:
+            f = open(self.path, "rb")  # noqa: SIM115
+        except OSError as e:
+            raise RecordingError(f"cannot open recording {self.path}: {e}") from e
+        with f:
+            f.seek(0, io.SEEK_END)
+            rep.size_bytes = f.tell()
+            f.seek(0)
+            if f.read(8) != MAGIC:
+                raise RecordingError(f"{self.path} is not an MCAP file")
+            pos = 8
+            schemas: dict[int, str] = {}
+            channels: dict[int, tuple[str, str]] = {}
+
+            def handle(records) -> Iterator[RecordedMessage]:
+                for r in records:
+                    if isinstance(r, Schema):
+                        schemas[r.id] = r.name
+                    elif isinstance(r, Channel):
+                        channels[r.id] = (r.topic, schemas.get(r.schema_id, ""))
+                    elif isinstance(r, Message):
+                        topic, schema = channels.get(r.channel_id, ("?", ""))
+                        if self.topics is not None and topic not in self.topics:
+                            rep.messages += 1
+                            continue
+                        try:
+                            payload = json.loads(r.data)
+                        except ValueError:
+                            payload = {"_raw": r.data}
+                        rep.messages += 1
+                        yield RecordedMessage(topic, schema, r.log_time, payload)
+
+            while True:
+                hdr = f.read(9)
+                if len(hdr) < 9:
+                    rep.read_bytes = pos
+                    rep.error = "file ends without a footer" if not hdr else "file ends inside a record header"
+                    return
+                op, length = struct.unpack("<BQ", hdr)
+                body = f.read(min(length, rep.size_bytes - pos - 9))
+                if len(body) < length:
+                    rep.read_bytes = pos
+                    rep.error = f"file ends inside a record (opcode {op:#x}, {length} bytes)"
+                    if op == _OP_CHUNK:
+                        rep.lost_messages, rep.lost_until_ns = _partial_chunk_messages(body)
+                    return
+                stream = ReadDataStream(io.BytesIO(body))
+                try:
+                    if op == _OP_CHUNK:
+                        chunk = Chunk.read(stream)
+                        recs = breakup_chunk(chunk, validate_crc=True)
+                    elif op == _OP_SCHEMA:
+                        recs = [Schema.read(stream)]
+                    elif op == _OP_CHANNEL:
+                        recs = [Channel.read(stream)]
+                    elif op == _OP_MESSAGE:
+                        recs = [Message.read(stream, length)]
+                    elif op == _OP_METADATA:
+                        m = Metadata.read(stream)
+                        rep.metadata[m.name] = dict(m.metadata)
+                        recs = []
+                    else:
+                        recs = []
+                except Exception as e:  # noqa: BLE001 - a corrupt record ends the readable part
+                    rep.read_bytes = pos
+                    rep.error = f"corrupt record at byte {pos} (opcode {op:#x}): {e}"
+                    return
+                yield from handle(recs)
+                pos += 9 + length
+                if op == _OP_FOOTER:
+                    rep.read_bytes = rep.size_bytes  # the closing magic follows
+                    rep.complete = True
+                    return
+
+
+def iter_recording(path: str | Path, topics: set[str] | None = None) -> _Scanner:
+    """An iterable of :class:`RecordedMessage` in file order (``topics``: only these);
+    after iterating, ``.report`` is the :class:`ScanReport`. Tolerates truncation."""
+    return _Scanner(path, topics)
+
+
+# ------------------------------------------------------------- decoding
+def decode_calibration(payload: dict) -> dict[str, CameraModel]:
+    from mocapd.calibration.camera import CameraModel
+
+    return {c["name"]: CameraModel(c["name"], _np(c["K"]), _np(c["dist"]), tuple(c["size"]), _np(c["R"]),
+                                   _np(c["t"])) for c in payload["cameras"]}
+
+
+def decode_image(payload: dict, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
+    buf = np.frombuffer(base64.b64decode(payload["data"]), np.uint8)
+    img = cv2.imdecode(buf, flags)
+    if img is None:
+        raise RecordingError("an image message does not decode")
+    return img
+
+
+def payload_ns(payload: dict, fallback: int) -> int:
+    if "timestamp_ns" in payload:
+        return int(payload["timestamp_ns"])
+    t = payload.get("timestamp")
+    return int(t["sec"]) * 1_000_000_000 + int(t["nsec"]) if t else int(fallback)
+
+
+def decode_keypoints(p: dict) -> Keypoints2p5D:
+    from mocapd.fitting.types import Keypoints2p5D
+
+    return Keypoints2p5D(camera=p["camera"], timestamp_ns=int(p["timestamp_ns"]), uv_px=_np(p["uv_px"]),
+                         rel_depth=_np(p["rel_depth"]), conf=_np(p["conf"]), world_m=_np(p.get("world_m")),
+                         presence=float(p.get("presence", 1.0)), seq=int(p.get("seq", 0)))
+
+
+def decode_keypoints3d(p: dict) -> Keypoints3D:
+    from mocapd.fitting.types import Keypoints3D
+
+    cams = tuple(p.get("cameras") or ())
+    uv = _np(p.get("uv_px"))
+    return Keypoints3D(timestamp_ns=int(p["timestamp_ns"]), xyz_m=_np(p["xyz_m"]), conf=_np(p["conf"]),
+                       frame=p.get("frame", "world"), cameras=cams,
+                       uv_px=uv.reshape(len(cams), -1, 2) if uv is not None else None,
+                       uv_conf=_np(p.get("uv_conf")).reshape(len(cams), -1) if uv is not None else None,
+                       seq=int(p.get("seq", 0)))
+
+
+def decode_pose(p: dict) -> BodyPose:
+    from mocapd.fitting.types import BodyPose
+
+    return BodyPose(timestamp_ns=int(p["timestamp_ns"]), pose_aa=_np(p["pose_aa"]), betas=_np(p["betas"]),
+                    trans_m=_np(p["trans_m"]), scale=float(p["scale"]), joints_m=_np(p["joints_m"]),
+                    keypoints_m=_np(p["keypoints_m"]), tracking=p.get("tracking", "tracking"),
+                    frame=p.get("frame", "world"), seq=int(p.get("seq", 0)))
+
+
+@dataclass
+class Recording:
+    """Everything in a recording, decoded. ``frames[camera]`` in time order;
+    ``poses[topic]``; ``report`` says whether the file was whole and what was lost."""
+
+    path: Path
+    frames: dict[str, list] = field(default_factory=dict)
+    keypoints: dict[str, list] = field(default_factory=dict)
+    keypoints3d: list = field(default_factory=list)
+    poses: dict[str, list] = field(default_factory=dict)
+    calibration: dict = field(default_factory=dict)
+    topics: Counter = field(default_factory=Counter)
+    report: ScanReport = field(default_factory=ScanReport)
+
+    @property
+    def lost_bytes(self) -> int:
+        return self.report.lost_bytes
+
+    @property
+    def lost_messages(self) -> int:
+        return self.report.lost_messages
+
+    @property
+    def complete(self) -> bool:
+        return self.report.complete
+
+    @property
+    def cameras(self) -> list[str]:
+        return sorted(self.frames)
+
+    @property
+    def metadata(self) -> dict[str, dict]:
+        return self.report.metadata
+
+    @property
+    def start_ns(self) -> int | None:
+        m = self.report.metadata.get("mocapd", {})
+        return int(m["start_monotonic_ns"]) if "start_monotonic_ns" in m else None
+
+
+def read_recording(path: str | Path, *, images: bool = True) -> Recording:
+    """Read a whole recording (``images=False``: skip decoding frames). Tolerates a
+    truncated file: replays up to the last whole chunk; see ``.report``.
+    Raises RecordingError when the file is missing or not MCAP."""
+    from mocapd.drivers.frame import Frame
+
+    rec = Recording(Path(path))
+    scan = iter_recording(path)
+    depth: dict[tuple[str, int], np.ndarray] = {}
+    for m in scan:
+        rec.topics[m.topic] += 1
+        p = m.payload
+        parts = m.topic.strip("/").split("/")
+        if m.topic == TOPIC_CALIBRATION:
+            rec.calibration.update(decode_calibration(p))
+        elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "image":
+            if images:
+                cam = parts[0]
+                rec.frames.setdefault(cam, []).append(Frame(
+                    camera=cam, image_bgr=decode_image(p), timestamp_ns=payload_ns(p, m.log_time_ns),
+                    seq=int(p.get("seq", 0)), camera_model=rec.calibration.get(cam)))
+        elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "depth":
+            if images:
+                mm = decode_image(p, cv2.IMREAD_UNCHANGED)
+                depth[(parts[0], payload_ns(p, m.log_time_ns))] = mm.astype(np.float32) * 1e-3
+        elif m.schema == "mocapd.Keypoints2p5D":
+            kp = decode_keypoints(p)
+            rec.keypoints.setdefault(kp.camera, []).append(kp)
+        elif m.schema == "mocapd.Keypoints3D":
+            rec.keypoints3d.append(decode_keypoints3d(p))
+        elif m.schema == "mocapd.SmplPose":
+            rec.poses.setdefault(m.topic, []).append(decode_pose(p))
+    if depth:
+        for cam, frames in rec.frames.items():
+            for i, fr in enumerate(frames):
+                d = depth.get((cam, fr.timestamp_ns))
+                if d is not None and d.shape == fr.image_bgr.shape[:2]:
+                    frames[i] = Frame(fr.camera, fr.image_bgr, fr.timestamp_ns, fr.seq, d, fr.camera_model, fr.meta)
+    rec.report = scan.report
+    if not rec.report.complete:
+        log.warning("recording %s is truncated: %s; read %d messages, lost %d bytes (at least %d messages)",
+                    rec.path, rec.report.error, rec.report.messages, rec.report.lost_bytes,
+                    rec.report.lost_messages)
+    return rec
+
+
+__all__ = ["McapRecorder", "Recording", "RecordedMessage", "ScanReport", "SCHEMAS", "iter_recording",
+           "read_recording", "image_topic", "keypoints_topic", "depth_topic", "camera_info_topic"]

@@ -1,0 +1,361 @@
+"""Fakes at the camera vendor seams: a ``cv2.VideoCapture`` that behaves like a
+V4L2 device, and a ``depthai`` module with the v3 API's shape.
+
+Both are driven by a small "world" object the test controls: plug, unplug,
+replug, freeze, never open.
+"""
+
+from __future__ import annotations
+
+import datetime
+import time
+import types
+
+import cv2
+import numpy as np
+
+
+# --------------------------------------------------------------------------- V4L2
+class FakeV4L2Device:
+    """One webcam: frames at ``fps`` with a moving bar; kernel timestamps in ms."""
+
+    def __init__(self, width=160, height=120, fps=50.0):
+        self.width, self.height, self.fps = width, height, fps
+        self.plugged = True
+        self.frozen = False      # read() keeps returning True with the same buffer
+        self.generation = 0      # bumps on every unplug: open captures die
+        self.opens = 0
+        self.last = None         # (image, kernel time ms) of the newest buffer
+
+    def unplug(self):
+        self.plugged = False
+        self.generation += 1
+
+    def replug(self):
+        self.plugged = True
+
+
+class FakeV4L2World:
+    def __init__(self):
+        self.devices: dict = {}
+
+    def add(self, key, **kw) -> FakeV4L2Device:
+        d = FakeV4L2Device(**kw)
+        self.devices[key] = d
+        return d
+
+    def capture_class(self):
+        world = self
+
+        class FakeVideoCapture:
+            """The subset of cv2.VideoCapture the seam uses, with device behaviour."""
+
+            def __init__(self, index, api=None, params=None):
+                self._dev = world.devices.get(index)
+                self._open = self._dev is not None and self._dev.plugged
+                self.props: dict = {}
+                if self._open:
+                    self._dev.opens += 1
+                    self._gen = self._dev.generation
+                    self._n = 0
+                    self._next = time.monotonic()
+                timeout_ms = dict(zip(params[::2], params[1::2], strict=True)).get(
+                    cv2.CAP_PROP_READ_TIMEOUT_MSEC, 1000) if params else 1000
+                self._read_timeout = timeout_ms / 1000
+
+            def isOpened(self):
+                return self._open
+
+            def set(self, prop, value):
+                self.props[prop] = value
+                return True
+
+            def get(self, prop):
+                if prop == cv2.CAP_PROP_POS_MSEC:
+                    return d.last[1] if (d := self._dev) is not None and d.last else 0.0
+                return float(self.props.get(prop, 0.0))
+
+            def read(self):
+                d = self._dev
+                if not self._open:
+                    return False, None
+                if d.generation != self._gen or not d.plugged:
+                    time.sleep(min(0.05, self._read_timeout))  # select() fails with ENODEV
+                    return False, None
+                if d.frozen and d.last is not None:   # a hung device: same buffer, same time
+                    time.sleep(1.0 / d.fps)
+                    return True, d.last[0].copy()
+                now = time.monotonic()
+                if self._next > now:
+                    time.sleep(self._next - now)
+                self._next = max(self._next + 1.0 / d.fps, time.monotonic())
+                img = np.full((d.height, d.width, 3), 40, np.uint8)
+                x = (self._n * 5) % d.width
+                img[:, x:x + 4] = 250
+                img[0, 0, 0] = self._n % 256
+                self._n += 1
+                d.last = (img, time.monotonic_ns() / 1e6)
+                return True, img.copy()
+
+            def release(self):
+                self._open = False
+
+        return FakeVideoCapture
+
+
+# --------------------------------------------------------------------------- depthai
+class FakeOakWorld:
+    """The OAK the fake depthai talks to."""
+
+    def __init__(self, width=160, height=120, fps=50.0, mxid="14442C10D13EABCE00"):
+        self.width, self.height, self.fps, self.mxid = width, height, fps, mxid
+        self.plugged = True
+        self.generation = 0
+        self.pipelines_started = 0
+        self.clock_offset = datetime.timedelta(seconds=0.0)   # dai.Clock == steady clock here
+        self.K = [[100.0, 0.0, 80.0], [0.0, 101.0, 60.0], [0.0, 0.0, 1.0]]
+        self.dist = [-0.1, 0.02, 0.001, -0.001, 0.003] + [0.0] * 9
+        self.depth_mm = 1500
+
+    def unplug(self):
+        self.plugged = False
+        self.generation += 1
+
+    def replug(self):
+        self.plugged = True
+
+
+def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
+    """A module with the depthai v3 names mocapd uses, behaving like a device."""
+    dai = types.ModuleType("depthai")
+    dai.__version__ = "3.99.0-fake"
+
+    class XLinkError(RuntimeError):
+        pass
+
+    class XLinkReadError(XLinkError):
+        pass
+
+    dai.XLinkError, dai.XLinkReadError = XLinkError, XLinkReadError
+
+    class CameraBoardSocket:
+        CAM_A, CAM_B, CAM_C = "CAM_A", "CAM_B", "CAM_C"
+
+    dai.CameraBoardSocket = CameraBoardSocket
+
+    class _Type:
+        BGR888i, BGR888p, NV12, RAW16 = "BGR888i", "BGR888p", "NV12", "RAW16"
+
+    class ImgFrame:
+        Type = _Type
+
+        def __init__(self, data, ts, seq, typ):
+            self._data, self._ts, self._seq, self._type = data, ts, seq, typ
+
+        def getCvFrame(self):
+            return self._data.copy()
+
+        def getFrame(self):
+            return self._data
+
+        def getTimestamp(self):
+            return self._ts
+
+        def getTimestampDevice(self):
+            return self._ts - datetime.timedelta(seconds=100)
+
+        def getSequenceNum(self):
+            return self._seq
+
+        def getWidth(self):
+            return self._data.shape[1]
+
+        def getHeight(self):
+            return self._data.shape[0]
+
+    dai.ImgFrame = ImgFrame
+
+    class Clock:
+        @staticmethod
+        def now():
+            return datetime.timedelta(seconds=time.monotonic()) + world.clock_offset
+
+    dai.Clock = Clock
+
+    class CalibrationHandler:
+        def getCameraIntrinsics(self, socket, resizeWidth=-1, resizeHeight=-1):
+            sx = resizeWidth / world.width if resizeWidth > 0 else 1.0
+            sy = resizeHeight / world.height if resizeHeight > 0 else 1.0
+            K = np.array(world.K)
+            K[0] *= sx
+            K[1] *= sy
+            return K.tolist()
+
+        def getDistortionCoefficients(self, socket):
+            return list(world.dist)
+
+    class DeviceInfo:
+        def __init__(self, name=""):
+            self.name = name
+
+    dai.DeviceInfo = DeviceInfo
+
+    class Device:
+        def __init__(self, *args):
+            if not world.plugged:
+                raise RuntimeError("No available devices")
+            if args and isinstance(args[0], str) and args[0] not in (world.mxid, ""):
+                raise RuntimeError(f"Cannot find device with id {args[0]}")
+            self._closed = False
+
+        def readCalibration(self):
+            return CalibrationHandler()
+
+        def getDeviceId(self):
+            return world.mxid
+
+        def isClosed(self):
+            return self._closed
+
+        def close(self):
+            self._closed = True
+
+    dai.Device = Device
+
+    class MessageQueue:
+        def __init__(self, maxSize, blocking, producer):
+            self.maxSize, self.blocking = maxSize, blocking
+            self._producer = producer
+
+        def tryGet(self):
+            return self._producer(block=False)
+
+        def get(self, timeout=None):
+            return self._producer(block=True, timeout=timeout)
+
+    class Output:
+        def __init__(self, pipeline, kind, size, typ, fps):
+            self.pipeline, self.kind, self.size, self.type, self.fps = pipeline, kind, size, typ, fps
+            self.queue = None
+
+        def createOutputQueue(self, maxSize=16, blocking=False):
+            self.queue = MessageQueue(maxSize, blocking, lambda **kw: self.pipeline._produce(self, **kw))
+            return self.queue
+
+        def link(self, other):
+            other.linked = self
+
+    class _Input:
+        linked = None
+
+    class Camera:
+        def __init__(self, pipeline):
+            self.pipeline = pipeline
+            self.socket = None
+            self.outputs = []
+
+        def build(self, boardSocket=None, sensorResolution=None, sensorFps=None):
+            self.socket = boardSocket
+            return self
+
+        def requestOutput(self, size, type=None, resizeMode=None, fps=None, enableUndistortion=None):
+            o = Output(self.pipeline, "color" if self.socket in (None, "CAM_A") else "mono", size, type, fps)
+            self.outputs.append(o)
+            return o
+
+    class StereoDepth:
+        class PresetMode:
+            DEFAULT, ROBOTICS = "DEFAULT", "ROBOTICS"
+
+        def __init__(self, pipeline):
+            self.pipeline = pipeline
+            self.align = None
+            self.out_size = None
+            self.left = _Input()
+            self.right = _Input()
+            self.depth = Output(pipeline, "depth", None, "RAW16", None)
+
+        def build(self, left, right, presetMode=None):
+            self.left.linked, self.right.linked = left, right
+            return self
+
+        def setDepthAlign(self, socket):
+            self.align = socket
+
+        def setOutputSize(self, w, h):
+            self.out_size = (w, h)
+            self.depth.size = (w, h)
+
+    node = types.SimpleNamespace(Camera=Camera, StereoDepth=StereoDepth)
+    dai.node = node
+
+    class Pipeline:
+        def __init__(self, device=None):
+            self.device = device if device is not None else Device()
+            self.nodes = []
+            self.running = False
+            self._seq = {}
+            self._next = {}
+
+        def create(self, cls):
+            n = cls(self)
+            self.nodes.append(n)
+            return n
+
+        def getDefaultDevice(self):
+            return self.device
+
+        def start(self):
+            if not world.plugged:
+                raise XLinkError("X_LINK_DEVICE_NOT_FOUND")
+            self._gen = world.generation
+            self.running = True
+            world.pipelines_started += 1
+
+        def isRunning(self):
+            return self.running and world.generation == self._gen
+
+        def stop(self):
+            self.running = False
+
+        def _produce(self, out, block, timeout=None):
+            if not self.running:
+                raise RuntimeError("pipeline not running")
+            if world.generation != self._gen:
+                raise XLinkReadError("Couldn't read data from stream: X_LINK_ERROR")
+            period = 1.0 / (out.fps or world.fps)
+            now = time.monotonic()
+            due = self._next.get(id(out), now)
+            if due > now:
+                if not block:
+                    return None
+                wait = due - now
+                limit = timeout.total_seconds() if timeout is not None else wait
+                if wait > limit:
+                    time.sleep(limit)
+                    return None
+                time.sleep(wait)
+            self._next[id(out)] = max(due + period, time.monotonic() - period)
+            seq = self._seq.get(id(out), 0)
+            self._seq[id(out)] = seq + 1
+            ts = Clock.now() - datetime.timedelta(milliseconds=2)
+            w, h = out.size
+            if out.kind == "depth":
+                data = np.full((h, w), world.depth_mm, np.uint16)
+                return ImgFrame(data, ts, seq, "RAW16")
+            img = np.full((h, w, 3), 30, np.uint8)
+            img[:, (seq * 5) % w] = 255
+            return ImgFrame(img, ts, seq, out.type)
+
+    dai.Pipeline = Pipeline
+    return dai
+
+
+def wait_until(pred, timeout=5.0, step=0.01):
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(step)
+    return pred()
+

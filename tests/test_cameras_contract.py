@@ -1,0 +1,231 @@
+"""One contract for every camera kind (after python-can's back2back tests).
+
+Each kind runs against its fake or generated input. Real hardware joins when
+an environment variable names it: ``MOCAPD_TEST_V4L2=/dev/video0`` (or an
+index) and ``MOCAPD_TEST_OAK=1`` (or an MXID) add the real devices.
+"""
+
+from __future__ import annotations
+
+import gc
+import os
+import sys
+import time
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.daemon.config import CameraConfig
+from mocapd.daemon.errors import DeviceError
+from mocapd.drivers.cameras import KINDS, CameraSource, cv2_capture, open_camera, sync_timelines
+from mocapd.drivers.frame import Frame
+from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai
+
+W, H, FPS = 160, 120, 40.0
+
+
+def _video(path):
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (W, H))
+    assert vw.isOpened()
+    for i in range(12):
+        img = np.full((H, W, 3), 20 * (i % 10), np.uint8)
+        cv2.putText(img, str(i), (10, 60), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (255, 255, 255), 2)
+        vw.write(img)
+    vw.release()
+    return path
+
+
+def _images(folder):
+    folder.mkdir()
+    for i in range(12):
+        img = np.zeros((H, W, 3), np.uint8)
+        img[:, : (i + 1) * 10] = 200
+        cv2.imwrite(str(folder / f"frame_{i:04d}.png"), img)
+    return folder
+
+
+def _mcap(path):
+    from mocapd.drivers.recording import McapRecorder
+
+    src = open_camera(CameraConfig(name="cam", kind="fake", width=W, height=H, fps=FPS, realtime=False))
+    with src, McapRecorder(path) as rec:
+        cm = CameraModel.from_fov("cam", (W, H), 60.0)
+        rec.write_calibration({"cam": cm})
+        for _ in range(12):
+            rec.write_frame(src.read(1.0))
+    return path
+
+
+def _real_v4l2():
+    dev = os.environ.get("MOCAPD_TEST_V4L2")
+    return [pytest.param("v4l2-real", id="v4l2-real")] if dev else []
+
+
+def _real_oak():
+    return [pytest.param("oak-real", id="oak-real")] if os.environ.get("MOCAPD_TEST_OAK") else []
+
+
+ALL = ["v4l2", "oak", "video", "images", "mcap", "synthetic", "fake"]
+PARAMS = ALL + _real_v4l2() + _real_oak()
+
+
+@pytest.fixture
+def source_cfg(request, tmp_path, monkeypatch):
+    kind = request.param
+    base = dict(name="cam", width=W, height=H, fps=FPS, read_timeout_s=1.0, open_timeout_s=1.0,
+                reconnect_max_s=0.2)
+    if kind == "v4l2":
+        world = FakeV4L2World()
+        world.add(0, width=W, height=H, fps=FPS)
+        monkeypatch.setattr(cv2_capture, "VideoCapture", world.capture_class())
+        return CameraConfig(kind="v4l2", device=0, **base)
+    if kind == "v4l2-real":
+        dev = os.environ["MOCAPD_TEST_V4L2"]
+        return CameraConfig(kind="v4l2", device=int(dev) if dev.isdigit() else dev,
+                            **{**base, "width": 640, "height": 480, "fps": 30})
+    if kind == "oak":
+        monkeypatch.setitem(sys.modules, "depthai", make_fake_depthai(FakeOakWorld(W, H, FPS)))
+        return CameraConfig(kind="oak", depth=True, **base)
+    if kind == "oak-real":
+        dev = os.environ["MOCAPD_TEST_OAK"]
+        return CameraConfig(kind="oak", device=None if dev == "1" else dev, depth=True,
+                            **{**base, "width": 640, "height": 400, "fps": 30, "open_timeout_s": 20})
+    if kind == "video":
+        return CameraConfig(kind="video", path=str(_video(tmp_path / "v.avi")), realtime=False, **base)
+    if kind == "images":
+        return CameraConfig(kind="images", path=str(_images(tmp_path / "imgs")), realtime=False, **base)
+    if kind == "mcap":
+        return CameraConfig(kind="mcap", path=str(_mcap(tmp_path / "r.mcap")), realtime=False, **base)
+    if kind == "synthetic":
+        return CameraConfig(kind="synthetic", realtime=False, **base)
+    return CameraConfig(kind="fake", realtime=False, **base)
+
+
+def test_every_kind_is_registered():
+    assert sorted(KINDS) == sorted(ALL)
+
+
+@pytest.mark.parametrize("source_cfg", PARAMS, indirect=True)
+def test_contract_read_frames(source_cfg):
+    cam = open_camera(source_cfg)
+    assert isinstance(cam, CameraSource) and cam.name == "cam"
+    with cam:
+        frames = []
+        t_end = time.monotonic() + 10
+        while len(frames) < 8 and time.monotonic() < t_end:
+            f = cam.read(0.5)
+            if f is not None:
+                frames.append(f)
+        assert len(frames) == 8
+        for f in frames:
+            assert isinstance(f, Frame) and f.camera == "cam"
+            assert f.image_bgr.dtype == np.uint8 and f.image_bgr.ndim == 3
+            assert f.camera_model is not None and f.camera_model.size_wh == f.size_wh
+        assert [f.seq for f in frames] == list(range(8))
+        ts = [f.timestamp_ns for f in frames]
+        assert all(b > a for a, b in zip(ts, ts[1:], strict=False)), "timestamps must increase"
+        assert abs(ts[-1] - time.monotonic_ns()) < 60e9, "timestamps are host monotonic ns"
+        assert cam.camera_model is not None
+        assert cam.stats.frames == 8 and cam.stats.connected
+        # different pixels from frame to frame: the source really moves on
+        assert not np.array_equal(frames[0].image_bgr, frames[-1].image_bgr)
+    assert cam.closed and not cam.stats.connected
+    cam.close()                                   # idempotent
+    with pytest.raises(DeviceError):
+        cam.read(0.1)
+
+
+@pytest.mark.parametrize("source_cfg", PARAMS, indirect=True)
+def test_contract_timeout_is_honoured(source_cfg):
+    with open_camera(source_cfg) as cam:
+        t0 = time.monotonic()
+        cam.read(0.0)                             # non-blocking: returns at once, frame or not
+        assert time.monotonic() - t0 < 0.5
+
+
+@pytest.mark.parametrize("source_cfg", PARAMS, indirect=True)
+def test_contract_given_model_wins(source_cfg):
+    given = CameraModel.from_fov("cam", (source_cfg.width, source_cfg.height), 42.0)
+    with open_camera(source_cfg, given) as cam:
+        f = None
+        for _ in range(50):
+            f = f or cam.read(0.5)
+        assert f is not None and f.camera_model is given and cam.camera_model is given
+
+
+@pytest.mark.parametrize("source_cfg", ["fake", "video"], indirect=True)
+def test_unclosed_source_warns(source_cfg):
+    cam = open_camera(source_cfg).open()
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        del cam
+        gc.collect()
+    assert any(issubclass(x.category, ResourceWarning) and "never closed" in str(x.message) for x in w)
+
+
+def test_read_before_open_is_an_error():
+    cam = open_camera(CameraConfig(name="x", kind="fake"))
+    with pytest.raises(DeviceError, match="before open"):
+        cam.read(0.1)
+
+
+# ---------------------------------------------------------------- file timing
+def test_video_realtime_pacing_and_end(tmp_path):
+    cfg = CameraConfig(name="v", kind="video", path=str(_video(tmp_path / "v.avi")), realtime=True)
+    with open_camera(cfg) as cam:
+        t0 = time.monotonic()
+        frames = [cam.read(1.0) for _ in range(12)]
+        dt = time.monotonic() - t0
+        assert all(f is not None for f in frames)
+        assert 11 / FPS * 0.8 < dt < 11 / FPS * 2 + 0.3           # recorded timing (40 fps)
+        gaps = np.diff([f.timestamp_ns for f in frames]) / 1e6
+        assert np.allclose(gaps, 1000 / FPS, atol=0.01)
+        assert cam.read(0.1) is None and cam.at_end
+
+
+def test_fast_mode_and_loop(tmp_path):
+    cfg = CameraConfig(name="i", kind="images", path=str(_images(tmp_path / "imgs")), realtime=False,
+                       loop=True, fps=25)
+    with open_camera(cfg) as cam:
+        t0 = time.monotonic()
+        frames = [cam.read(1.0) for _ in range(30)]
+        assert time.monotonic() - t0 < 2.0                        # as fast as possible
+        assert all(f is not None for f in frames) and not cam.at_end
+        assert [f.meta["index"] for f in frames[10:14]] == [10, 11, 0, 1]
+        gaps = np.diff([f.timestamp_ns for f in frames]) / 1e6
+        assert np.allclose(gaps, 40.0, atol=0.01)                 # timeline keeps running over the loop
+
+
+def test_sync_timelines_aligns_files(tmp_path):
+    v = _video(tmp_path / "v.avi")
+    cams = [open_camera(CameraConfig(name=n, kind="video", path=str(v), realtime=False)).open()
+            for n in ("a", "b")]
+    try:
+        epoch = sync_timelines(cams)
+        fa = [cams[0].read(1.0) for _ in range(3)]
+        time.sleep(0.05)
+        fb = [cams[1].read(1.0) for _ in range(3)]
+        assert [f.timestamp_ns for f in fa] == [f.timestamp_ns for f in fb]
+        assert fa[0].timestamp_ns == epoch
+    finally:
+        for c in cams:
+            c.close()
+
+
+def test_mcap_replay_keeps_recorded_spacing_and_calibration(tmp_path):
+    path = _mcap(tmp_path / "r.mcap")
+    from mocapd.drivers.recording import read_recording
+
+    rec = read_recording(path)
+    with open_camera(CameraConfig(name="cam", kind="mcap", path=str(path), realtime=False)) as cam:
+        frames = [cam.read(1.0) for _ in range(12)]
+        assert cam.read(0.1) is None and cam.at_end
+    rec_ts = np.array([f.timestamp_ns for f in rec.frames["cam"]])
+    got_ts = np.array([f.timestamp_ns for f in frames])
+    assert np.array_equal(np.diff(rec_ts), np.diff(got_ts))
+    assert np.allclose(frames[0].camera_model.K, rec.calibration["cam"].K)
+    # same pixels as the recording holds
+    assert np.array_equal(frames[5].image_bgr, rec.frames["cam"][5].image_bgr)

@@ -1,0 +1,168 @@
+"""Device faults at the vendor seam: unplug/replug, never-opening devices, frozen frames.
+
+The fakes (tests/camera_fakes.py) replace ``cv2.VideoCapture`` in the OpenCV
+seam and the whole ``depthai`` module; the drivers above them run unchanged.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import time
+
+import pytest
+from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai
+
+from mocapd.daemon.config import CameraConfig
+from mocapd.daemon.errors import DeviceError, DeviceNotAvailable
+from mocapd.drivers.cameras import cv2_capture, open_camera
+
+
+@pytest.fixture
+def v4l2_world(monkeypatch):
+    world = FakeV4L2World()
+    monkeypatch.setattr(cv2_capture, "VideoCapture", world.capture_class())
+    return world
+
+
+@pytest.fixture
+def oak_world(monkeypatch):
+    world = FakeOakWorld()
+    monkeypatch.setitem(sys.modules, "depthai", make_fake_depthai(world))
+    return world
+
+
+def cfg(kind="v4l2", **kw):
+    base = dict(name="cam", kind=kind, device=0, width=160, height=120, fps=50, read_timeout_s=0.3,
+                open_timeout_s=0.5, reconnect_max_s=0.2)
+    if kind == "oak":
+        base["device"] = None
+    base.update(kw)
+    return CameraConfig(**base)
+
+
+def read_frames(cam, n, timeout_s=5.0):
+    got, t_end = [], time.monotonic() + timeout_s
+    while len(got) < n and time.monotonic() < t_end:
+        f = cam.read(0.1)
+        if f is not None:
+            got.append(f)
+    return got
+
+
+def warnings_of(caplog, text):
+    return [r for r in caplog.records if r.levelno >= logging.WARNING and text in r.getMessage()]
+
+
+# ------------------------------------------------------------------ unplug / replug
+def test_v4l2_unplug_replug_recovers_and_reports_once(v4l2_world, caplog):
+    caplog.set_level(logging.DEBUG, logger="mocapd.cameras")
+    dev = v4l2_world.add(0)
+    with open_camera(cfg()) as cam:
+        assert len(read_frames(cam, 5)) == 5
+        dev.unplug()
+        t_end = time.monotonic() + 1.2          # down for > 1 s: many reconnect attempts
+        during = 0
+        while time.monotonic() < t_end:
+            during += cam.read(0.05) is not None
+        assert during <= 1                      # at most the frame grabbed before the unplug
+        assert cam.stats.failures >= 1 and not cam.stats.connected
+        dev.replug()
+        back = read_frames(cam, 30, timeout_s=3.0)      # > read_timeout_s of good frames
+        assert len(back) == 30, "camera did not come back on its own"
+        seqs = [f.seq for f in back]
+        assert seqs == sorted(seqs) and cam.stats.reconnects >= 1
+        attempts = cam.stats.open_attempts
+    # reported once (one warning for the failure, one for the recovery), not in a spin
+    assert len(warnings_of(caplog, "failed")) == 1
+    assert len(warnings_of(caplog, "recovered")) == 1
+    # it really retried with back-off, and bounded: not hundreds of attempts in 1.2 s
+    assert 4 <= attempts < 30
+
+
+def test_oak_xlink_error_rebuilds_pipeline(oak_world, caplog):
+    caplog.set_level(logging.INFO, logger="mocapd.cameras")
+    with open_camera(cfg("oak")) as cam:
+        assert len(read_frames(cam, 3)) == 3
+        assert oak_world.pipelines_started == 1
+        oak_world.unplug()
+        t_end = time.monotonic() + 0.8
+        while time.monotonic() < t_end:
+            cam.read(0.05)
+        oak_world.replug()
+        assert len(read_frames(cam, 30, timeout_s=3.0)) == 30
+        assert oak_world.pipelines_started >= 2 and cam.builds >= 2
+    msgs = warnings_of(caplog, "failed")
+    assert len(msgs) == 1 and "X_LINK" in msgs[0].getMessage()
+    assert len(warnings_of(caplog, "recovered")) == 1
+
+
+# ------------------------------------------------------------------ never opens
+@pytest.mark.parametrize("kind", ["v4l2", "oak"])
+def test_never_opening_camera_bounded_wait_clear_error(kind, v4l2_world, oak_world):
+    oak_world.plugged = False                   # no device 0 in the v4l2 world either
+    cam = open_camera(cfg(kind, open_timeout_s=0.4))
+    t0 = time.monotonic()
+    with pytest.raises(DeviceNotAvailable) as ei:
+        cam.open()
+    dt = time.monotonic() - t0
+    assert 0.35 <= dt < 1.5
+    msg = str(ei.value)
+    assert "did not open within 0.4 s" in msg and "cam" in msg and "attempt" in msg
+    cam.close()
+    cam.close()                                 # idempotent
+    with pytest.raises(DeviceError):
+        cam.read(0.1)
+
+
+def test_missing_by_id_path_names_the_path(v4l2_world):
+    cam = open_camera(cfg(device="/dev/v4l/by-id/usb-nothing-video-index0", open_timeout_s=0.1))
+    with pytest.raises(DeviceNotAvailable, match="by-id/usb-nothing.*no such device"):
+        cam.open()
+
+
+# ------------------------------------------------------------------ stale frames
+def test_v4l2_frozen_timestamp_counts_as_failure(v4l2_world, caplog):
+    caplog.set_level(logging.INFO, logger="mocapd.cameras")
+    dev = v4l2_world.add(0)
+    with open_camera(cfg()) as cam:
+        assert len(read_frames(cam, 3)) == 3
+        dev.frozen = True                      # read() keeps returning True, same buffer and time
+        t_end = time.monotonic() + 0.6
+        delivered = 0
+        while time.monotonic() < t_end:
+            delivered += cam.read(0.05) is not None
+        assert delivered <= 1                   # frozen frames are not handed on
+        assert cam.stats.stale > 3
+        assert cam.stats.failures >= 1 and "stale" in cam.stats.last_error
+        dev.frozen = False
+        assert len(read_frames(cam, 30, timeout_s=3.0)) == 30
+        assert cam.stats.reconnects >= 1
+    assert len(warnings_of(caplog, "failed")) == 1
+    assert len(warnings_of(caplog, "recovered")) == 1
+
+
+# ------------------------------------------------------------------ lazy imports
+def test_webcam_config_never_imports_depthai(tmp_path):
+    code = (
+        "import sys\n"
+        "from mocapd.daemon.config import CameraConfig\n"
+        "from mocapd.drivers.cameras import open_camera\n"
+        "import mocapd.drivers.cameras.v4l2, mocapd.drivers.cameras.files, mocapd.drivers.recording\n"
+        "cam = open_camera(CameraConfig(name='w', kind='v4l2', device='/dev/v4l/none', open_timeout_s=0.05))\n"
+        "try:\n    cam.open()\nexcept Exception as e:\n    print(type(e).__name__)\n"
+        "cam.close()\n"
+        "print('depthai' in sys.modules)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["DeviceNotAvailable", "False"]
+
+
+def test_missing_depthai_is_device_not_available(monkeypatch):
+    monkeypatch.setitem(sys.modules, "depthai", None)   # import depthai -> ImportError
+    cam = open_camera(cfg("oak", open_timeout_s=0.1))
+    with pytest.raises(DeviceNotAvailable, match="depthai"):
+        cam.open()
+    cam.close()
