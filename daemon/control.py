@@ -50,13 +50,23 @@ def socket_path(rdir: str | Path | None = None) -> Path:
 
 
 class ControlServer:
-    """Serves e-stop / clear / status for a fan-out on a Unix stream socket (own thread)."""
+    """Serves e-stop / clear / status on a Unix stream socket (own thread).
 
-    def __init__(self, fanout, path: str | Path | None = None,
-                 status_extra: Callable[[], dict] | None = None) -> None:
-        self.fanout = fanout
+    ``target`` is a :class:`~mocapd.daemon.sinks.SinkFanout` or anything with
+    ``estop(latched=True)``, ``clear_estop()`` (or ``estop(latched=False)``),
+    ``estopped`` and ``stats()`` (the daemon's Pipeline). ``on_estop`` /
+    ``on_clear``, when given, are called instead (e.g. the service's own
+    request flags); they run in the control thread and must not block.
+    """
+
+    def __init__(self, target, path: str | Path | None = None,
+                 status_extra: Callable[[], dict] | None = None,
+                 on_estop: Callable[[], None] | None = None,
+                 on_clear: Callable[[], None] | None = None) -> None:
+        self.fanout = target
         self.path = Path(path) if path is not None else socket_path()
         self.status_extra = status_extra
+        self.on_estop, self.on_clear = on_estop, on_clear
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -107,16 +117,29 @@ class ControlServer:
         except json.JSONDecodeError as e:
             return {"ok": False, "error": f"bad request: {e}"}
         cmd = msg.get("cmd")
+        t = self.fanout
         if cmd == "estop":
-            self.fanout.estop(True, reason=str(msg.get("reason") or "mocapd estop"))
+            if self.on_estop is not None:
+                self.on_estop()
+            else:
+                t.estop(latched=True)
             log.warning("e-stop latched by control socket")
         elif cmd == "clear":
-            self.fanout.estop(False)
+            if self.on_clear is not None:
+                self.on_clear()
+            elif hasattr(t, "clear_estop"):
+                t.clear_estop()
+            else:
+                t.estop(latched=False)
             log.warning("e-stop cleared by control socket")
         elif cmd != "status":
             return {"ok": False, "error": f"unknown command {cmd!r} (estop, clear, status)"}
-        out = {"ok": True, "estop": self.fanout.latch.tripped, "reason": self.fanout.latch.reason,
-               "trips": self.fanout.latch.trips, "sinks": self.fanout.stats()}
+        latch = getattr(t, "latch", None)
+        st = t.stats() if hasattr(t, "stats") else {}
+        sinks = st.get("sinks", st) if isinstance(st, dict) else {}
+        out = {"ok": True, "estop": bool(getattr(t, "estopped", latch.tripped if latch else False)),
+               "reason": latch.reason if latch else "", "trips": latch.trips if latch else 0,
+               "sinks": _jsonable(sinks)}
         if self.status_extra is not None:
             out.update(self.status_extra())
         return out
@@ -134,6 +157,14 @@ class ControlServer:
             self.path.unlink()
         except OSError:
             pass
+
+
+def _jsonable(x):
+    try:
+        json.dumps(x)
+        return x
+    except (TypeError, ValueError):
+        return json.loads(json.dumps(x, default=str))
 
 
 def _readline(conn: socket.socket, limit: int = 65536) -> str:
@@ -158,16 +189,20 @@ def _alive(path: Path) -> bool:
         s.close()
 
 
-def start_control(fanout, path: str | Path | None = None, status_extra=None) -> ControlServer:
-    """What the daemon calls once its sinks exist; ``.stop()`` the result at shutdown."""
-    return ControlServer(fanout, path, status_extra).start()
+def start_control(target, path: str | Path | None = None, status_extra=None, on_estop=None,
+                  on_clear=None) -> ControlServer:
+    """What the daemon calls once its sinks exist; ``.stop()`` the result at shutdown.
+
+    Raises DeviceNotAvailable when another daemon already serves that socket."""
+    return ControlServer(target, path, status_extra, on_estop, on_clear).start()
 
 
 def install_estop_signal(fanout, signum: int = signal.SIGUSR1) -> Callable[[], None]:
     """SIGUSR1 latches the e-stop. Main thread only. Returns a function restoring the old handler.
 
     The handler only trips the lock-free latch (attribute writes), which the
-    sink threads poll every tick."""
+    sink threads poll every tick. (The daemon's service handles SIGUSR1 in its
+    own signal capture and calls ``Pipeline.estop``; this is for other hosts.)"""
     latch = fanout.latch
 
     def _handler(_sig, _frame):

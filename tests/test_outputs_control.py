@@ -1,0 +1,107 @@
+"""E-stop over the control socket, the ``mocapd estop`` verb and SIGUSR1."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.config import OutputConfig
+from mocapd.daemon.control import install_estop_signal, send_command, start_control
+from mocapd.daemon.errors import DeviceNotAvailable
+from mocapd.daemon.sinks import HardwareSink, SinkFanout, estop_input_active
+from mocapd.drivers.outputs.hardware import make_driver
+from mocapd.drivers.outputs.retarget import Retargeter
+
+sys.path.insert(0, str(Path(__file__).parent))
+from outputs_common import channels, make_pose  # noqa: E402
+
+
+def fanout():
+    cfg = OutputConfig(kind="maestro", port="loop://", channels=channels("maestro", 2))
+    return SinkFanout([HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))])
+
+
+def test_control_socket_estop_clear_status(tmp_path):
+    fan = fanout()
+    sock = tmp_path / "run" / "control.sock"
+    srv = start_control(fan, sock)
+    try:
+        assert oct(sock.stat().st_mode & 0o777) == "0o600"
+        assert send_command("status", sock)["estop"] is False
+        r = send_command("estop", sock)
+        assert r["ok"] and r["estop"] and fan.sinks[0].latch.tripped and "maestro" in r["sinks"]
+        assert send_command("bogus", sock)["ok"] is False
+        with pytest.raises(DeviceNotAvailable, match="already"):
+            start_control(fan, sock)
+        assert send_command("clear", sock)["estop"] is False and not fan.sinks[0].latch.tripped
+        # the verb, as a separate process
+        env = dict(os.environ)
+        run = [sys.executable, "-m", "mocapd.daemon.cli", "estop", "--socket", str(sock)]
+        r = subprocess.run(run, capture_output=True, text=True, env=env, timeout=30)
+        assert r.returncode == 0 and "LATCHED" in r.stdout and fan.latch.tripped
+        r = subprocess.run(run + ["--clear"], capture_output=True, text=True, env=env, timeout=30)
+        assert r.returncode == 0 and "clear" in r.stdout and not fan.latch.tripped
+    finally:
+        srv.stop()
+    assert not sock.exists()
+    r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "estop", "--socket", str(sock)],
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1 and "no running mocapd" in r.stderr
+
+
+def test_control_with_callbacks_and_pipeline_like_target(tmp_path):
+    calls = []
+
+    class P:  # the daemon's Pipeline shape
+        estopped = False
+
+        def estop(self, latched=True):
+            self.estopped = latched
+
+        def clear_estop(self):
+            self.estopped = False
+
+        def stats(self):
+            return {"sinks": {"a": {"drops": 0}}}
+
+    p = P()
+    srv = start_control(p, tmp_path / "c.sock", on_estop=lambda: (calls.append("e"), p.estop()))
+    try:
+        assert send_command("estop", tmp_path / "c.sock")["estop"] is True and calls == ["e"]
+        r = send_command("clear", tmp_path / "c.sock")
+        assert r["estop"] is False and r["sinks"] == {"a": {"drops": 0}}
+    finally:
+        srv.stop()
+
+
+def test_sigusr1_latches_every_sink():
+    fan = fanout()
+    s = fan.sinks[0]
+    restore = install_estop_signal(fan)
+    try:
+        s._tick(0.0)
+        os.kill(os.getpid(), signal.SIGUSR1)
+        time.sleep(0.05)
+        assert fan.estopped
+        s.submit(make_pose(np.zeros((24, 3))))
+        s._tick(0.01)
+        assert s.safety.state == "estop" and s.safe_offs == 1
+    finally:
+        restore()
+        s.driver.close()
+
+
+def test_estop_input_modes(tmp_path):
+    f = tmp_path / "value"
+    assert not estop_input_active(str(f), "exists")
+    assert estop_input_active(str(f), "high") and estop_input_active(str(f), "low")  # unreadable: fail safe
+    f.write_text("1\n")
+    assert estop_input_active(str(f), "exists") and estop_input_active(str(f), "high")
+    assert not estop_input_active(str(f), "low")
+    f.write_text("0\n")
+    assert not estop_input_active(str(f), "high") and estop_input_active(str(f), "low")
