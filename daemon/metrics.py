@@ -204,8 +204,8 @@ def scrape(url: str, timeout: float = 2.0) -> dict[str, list[tuple[dict, float]]
 def _hist_quantile(samples: list[tuple[dict, float]], q: float, match: dict) -> float:
     """Quantile estimate from cumulative histogram buckets (linear within a bucket)."""
     b = sorted(
-        ((float("inf") if l["le"] == "+Inf" else float(l["le"]), v) for l, v in samples
-         if all(l.get(k) == val for k, val in match.items())),
+        ((float("inf") if lb["le"] == "+Inf" else float(lb["le"]), v) for lb, v in samples
+         if all(lb.get(k) == val for k, val in match.items())),
     )
     if not b or b[-1][1] <= 0:
         return float("nan")
@@ -225,10 +225,10 @@ def _hist_quantile(samples: list[tuple[dict, float]], q: float, match: dict) -> 
 def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     """A short table of a scrape: per-stage fps and latency, cameras, tracking, sinks."""
     lines = []
-    fps = {l["stage"]: v for l, v in m.get("mocapd_stage_fps", [])}
-    stages = sorted({l["stage"] for l, _ in m.get("mocapd_stage_latency_seconds_count", [])})
+    fps = {lb["stage"]: v for lb, v in m.get("mocapd_stage_fps", [])}
+    stages = sorted({lb["stage"] for lb, _ in m.get("mocapd_stage_latency_seconds_count", [])})
     lines.append(f"{'stage':<14}{'fps':>8}{'p50 ms':>10}{'p99 ms':>10}{'count':>10}")
-    cnt = {l["stage"]: v for l, v in m.get("mocapd_stage_latency_seconds_count", [])}
+    cnt = {lb["stage"]: v for lb, v in m.get("mocapd_stage_latency_seconds_count", [])}
     buckets = m.get("mocapd_stage_latency_seconds_bucket", [])
     for st in stages:
         p50 = _hist_quantile(buckets, 0.5, {"stage": st}) * 1e3
@@ -239,19 +239,19 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
         n = sum(v for _, v in m.get("mocapd_e2e_latency_seconds_count", []))
         lines.append(f"{'e2e':<14}{fps.get('publish', 0.0):>8.1f}{_hist_quantile(e2e, 0.5, {}) * 1e3:>10.1f}"
                      f"{_hist_quantile(e2e, 0.99, {}) * 1e3:>10.1f}{int(n):>10d}")
-    state = next((l["state"] for l, v in m.get("mocapd_tracking_state", []) if v == 1.0), "none")
+    state = next((lb["state"] for lb, v in m.get("mocapd_tracking_state", []) if v == 1.0), "none")
     ratio = next((v for _, v in m.get("mocapd_tracking_ratio", [])), 0.0)
     lines.append(f"tracking: {state} ({ratio * 100:.0f}% of frames)")
-    rec = {l["camera"]: v for l, v in m.get("mocapd_camera_reconnects_total", [])}
-    up = {l["camera"]: v for l, v in m.get("mocapd_camera_up", [])}
+    rec = {lb["camera"]: v for lb, v in m.get("mocapd_camera_reconnects_total", [])}
+    up = {lb["camera"]: v for lb, v in m.get("mocapd_camera_up", [])}
     for cam in sorted(up):
         lines.append(f"camera {cam}: {'up' if up[cam] else 'DOWN'}, reconnects {int(rec.get(cam, 0))}")
-    drops = {l["where"]: v for l, v in m.get("mocapd_drops_total", [])}
+    drops = {lb["where"]: v for lb, v in m.get("mocapd_drops_total", [])}
     if drops:
         lines.append("drops: " + ", ".join(f"{k} {int(v)}" for k, v in sorted(drops.items())))
     sinks: dict[str, dict[str, float]] = collections.defaultdict(dict)
-    for l, v in m.get("mocapd_sink_stat", []):
-        sinks[l["sink"]][l["stat"]] = v
+    for lb, v in m.get("mocapd_sink_stat", []):
+        sinks[lb["sink"]][lb["stat"]] = v
     for name, d in sorted(sinks.items()):
         lines.append(f"sink {name}: " + ", ".join(f"{k} {v:g}" for k, v in sorted(d.items())))
     return "\n".join(lines)

@@ -131,6 +131,7 @@ class Trace:
     read_ns: int
     live_clock: bool
     stages_ms: dict[str, float] = field(default_factory=dict)
+    pick_ns: int = 0  # when perception took it (lossless mode measures from here)
 
     @property
     def start_ns(self) -> int:
@@ -433,6 +434,7 @@ class _CameraWorker:
             if p._abort.is_set():
                 continue
             f, trace = item
+            trace.pick_ns = time.monotonic_ns()
             t0 = time.perf_counter()
             try:
                 kp = self.detector.process(f)
@@ -702,7 +704,8 @@ class Pipeline:
         t0 = time.perf_counter()
         trace = min((v.trace for v in present.values()), key=lambda t: t.start_ns)
         trace = Trace(trace.capture_ns, trace.read_ns, trace.live_clock,
-                      {"perception": max(v.trace.stages_ms.get("perception", 0.0) for v in present.values())})
+                      {"perception": max(v.trace.stages_ms.get("perception", 0.0) for v in present.values())},
+                      min(v.trace.pick_ns for v in present.values()))
         ts = min(v.frame.timestamp_ns for v in present.values())
         kps = {k: v.kp for k, v in present.items()}
         min_kp = self.cfg.filter.min_tracked_keypoints
@@ -836,7 +839,10 @@ class Pipeline:
             e2e_ms = None
             if out is not None:
                 out = dataclasses.replace(out, timings_ms=dict(item.trace.stages_ms))
-                e2e = (time.monotonic_ns() - item.trace.start_ns) * 1e-9
+                # lossless: a frame waits for a free slot on purpose (backpressure), so
+                # latency counts from perception's pick-up; live: from capture
+                start = item.trace.pick_ns if self.lossless else item.trace.start_ns
+                e2e = (time.monotonic_ns() - start) * 1e-9
                 self._fanout.publish(out)
                 self.published += 1
                 self.metrics.e2e(e2e)

@@ -1,0 +1,112 @@
+"""End-to-end pipeline benchmark on the Pose2Sim demo clip (1 view and 4).
+
+For each view count it runs the real pipeline twice:
+
+- live: the clip looped at its recorded 60 fps through the dropping pipeline,
+  as a camera would feed it: end-to-end latency (frame read → handed to the
+  sinks) p50/p99, poses per second, frames dropped;
+- fast: every frame, with backpressure: throughput (frame sets per second).
+
+The overhead beyond model inference is stated separately: per pose,
+``e2e - (slowest view's ONNX inference time)``.
+
+    .venv/bin/python bench/pipeline.py [--seconds 8] [--views 1 4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def _cfg(videos, realtime: bool, loop: bool):
+    from mocapd.daemon.replay import replay_config
+
+    cfg = replay_config(videos, realtime=realtime, outputs=False)
+    return cfg.model_copy(update={"cameras": [c.model_copy(update={"loop": loop}) for c in cfg.cameras]})
+
+
+def _calib(root, names):
+    from mocapd.calibration.formats import import_qca, to_y_up
+
+    cams = list(to_y_up(import_qca(root / "calibration" / "Calib.qca.txt")).values())
+    return {n: cams[i].__class__(n, cams[i].K, cams[i].dist, cams[i].size_wh, cams[i].R, cams[i].t)
+            for i, n in enumerate(names)} if len(names) > 1 else None
+
+
+def _inference_ms(r) -> float:
+    vals = [kp.timings_ms.get("inference", np.nan) for kp in r.keypoints.values() if kp is not None]
+    return float(np.nanmax(vals)) if vals else float("nan")
+
+
+def run(views: int, seconds: float) -> dict:
+    from mocapd.daemon.datasets import pose2sim_demo, pose2sim_videos
+    from mocapd.daemon.replay import run_replay
+
+    root, vids = pose2sim_demo(), pose2sim_videos()[:views]
+    out = {"views": views}
+    # live: looped clip at 60 fps, stop after `seconds`
+    cfg = _cfg(vids, realtime=True, loop=True)
+    calib = _calib(root, [c.name for c in cfg.cameras])
+    results = []
+    from mocapd.daemon.pipeline import Pipeline
+
+    pipe = Pipeline(cfg, lossless=False, data_time=True, calibration=calib, on_result=results.append)
+    t0 = time.perf_counter()
+    pipe.start()
+    time.sleep(seconds)
+    wall = time.perf_counter() - t0
+    stats = pipe.stats()
+    summ = pipe.metrics.summary()
+    pipe.stop(5)
+    e2e = np.array([r.e2e_ms for r in results if r.e2e_ms is not None])
+    inf = np.array([_inference_ms(r) for r in results if r.e2e_ms is not None])
+    fit = np.array([r.stages_ms.get("fitting", np.nan) for r in results if r.e2e_ms is not None])
+    over = e2e - inf
+    frames_in = sum(c["frames"] for c in stats["cameras"].values())
+    out.update(
+        live_poses_per_s=len(e2e) / wall,
+        live_e2e_p50=np.percentile(e2e, 50), live_e2e_p99=np.percentile(e2e, 99),
+        live_inf_p50=np.nanpercentile(inf, 50), live_fit_p50=np.nanpercentile(fit, 50),
+        live_over_p50=np.nanpercentile(over, 50), live_over_p99=np.nanpercentile(over, 99),
+        live_frames_in=frames_in, live_drops=sum(stats["drops"].values()),
+        perception_p50=summ.get("perception", {}).get("p50", np.nan),
+    )
+    # fast: every frame of one pass
+    cfg = _cfg(vids, realtime=False, loop=False)
+    run_ = run_replay(cfg, fast=True, calibration=calib)
+    out.update(fast_sets=run_.frames, fast_sets_per_s=run_.frames / run_.wall_s,
+               fast_e2e_p50=run_.summary["e2e"]["p50"], fast_e2e_p99=run_.summary["e2e"]["p99"])
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=8.0, help="live run length per view count")
+    ap.add_argument("--views", type=int, nargs="+", default=[1, 4])
+    a = ap.parse_args(argv)
+    import logging
+
+    logging.basicConfig(level=logging.WARNING)
+    rows = [run(v, a.seconds) for v in a.views]
+    print(f"pipeline benchmark: Pose2Sim demo clip (1080x1920, 60 fps), {os.cpu_count()} CPU cores")
+    hdr = ("views", "live poses/s", "e2e p50 ms", "e2e p99 ms", "inference p50", "fit p50",
+           "overhead p50", "overhead p99", "frames in", "dropped", "fast sets/s")
+    print(" | ".join(hdr))
+    for r in rows:
+        print(" | ".join([
+            f"{r['views']}", f"{r['live_poses_per_s']:.1f}", f"{r['live_e2e_p50']:.1f}", f"{r['live_e2e_p99']:.1f}",
+            f"{r['live_inf_p50']:.1f}", f"{r['live_fit_p50']:.1f}", f"{r['live_over_p50']:.1f}",
+            f"{r['live_over_p99']:.1f}", f"{r['live_frames_in']}", f"{r['live_drops']}",
+            f"{r['fast_sets_per_s']:.1f}",
+        ]))
+    print("overhead = end-to-end latency minus the slowest view's ONNX inference time, per pose")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

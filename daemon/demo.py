@@ -1,0 +1,267 @@
+"""``mocapd demo`` (``make demo``): the full pipeline on the Pose2Sim demo footage.
+
+Fetches ``Demo_SinglePerson`` from the ``pose2sim==0.10.49`` wheel into the
+cache (once), replays one view (``--multiview``: all four, with the shipped
+Qualisys calibration converted by ``mocapd.calibration.formats.import_qca``)
+through perception → lifting/triangulation → fitting → filter → sinks with
+the shipped model, publishing to VMC (127.0.0.1) and WebSocket outputs, and
+writes into ``--out`` (default ``out/demo``): ``demo.mcap`` (recording),
+``poses.npz``, ``overlay.mp4`` (keypoints, skeleton and projected body mesh
+over the frames), ``contact_sheet.png``, then prints a summary table.
+
+When a stage it needs has not been built, it says which and stops: it never
+fakes a part of the path.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mocapd.daemon.config import load_config, validate_dict
+from mocapd.daemon.errors import MocapError
+from mocapd.fitting.types import HALPE_BONES
+
+log = logging.getLogger("mocapd.demo")
+
+VMC_PORT = 39539
+WS_PORT = 8765
+
+# (what, module, attribute) the demo needs
+NEEDS = [
+    ("perception (ONNX keypoint model)", "mocapd.fitting.perception", "PersonKeypointDetector"),
+    ("single-view lifting", "mocapd.fitting.lifting", "lift"),
+    ("streaming SMPL fitter", "mocapd.fitting.streaming", "StreamingFitter"),
+    ("body model", "mocapd.fitting.body_model", "load_body_model"),
+    ("video camera source", "mocapd.drivers.cameras.files", "VideoFileCamera"),
+    ("sinks fan-out", "mocapd.daemon.sinks", "SinkFanout"),
+    ("VMC output", "mocapd.drivers.outputs.vmc", "VmcSink"),
+    ("WebSocket output", "mocapd.drivers.outputs.websocket", "WebSocketSink"),
+    ("MCAP recorder", "mocapd.drivers.recording", "McapRecorder"),
+]
+NEEDS_MULTIVIEW = [
+    ("Qualisys calibration import", "mocapd.calibration.formats", "import_qca"),
+    ("multi-view triangulation", "mocapd.calibration.triangulate", "triangulate"),
+    ("frame grouping", "mocapd.drivers.cameras.grouping", "FrameGrouper"),
+]
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--multiview", action="store_true", help="all four views with the shipped calibration")
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument("--realtime", action="store_true",
+                   help="play at the recorded 60 fps through the live, dropping pipeline (default: every frame)")
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frame sets")
+    p.add_argument("--no-preview", action="store_true", help="do not serve the preview page")
+    p.add_argument("--no-video", action="store_true", help="skip the overlay video and contact sheet")
+
+
+def missing_parts(multiview: bool) -> list[str]:
+    """What the demo needs and cannot import yet (``what (module: reason)``)."""
+    out = []
+    for what, mod, attr in NEEDS + (NEEDS_MULTIVIEW if multiview else []):
+        try:
+            getattr(importlib.import_module(mod), attr)
+        except (ImportError, AttributeError) as e:
+            out.append(f"{what} ({mod}: {e})")
+    if not out:
+        try:
+            from mocapd.fitting.body_model import load_body_model
+
+            load_body_model("open")
+        except MocapError as e:
+            out.append(f"shipped body model ({e})")
+    return out
+
+
+def demo_config(videos: list[Path], calib_path: Path | None, out: Path):
+    from mocapd.daemon.replay import replay_config
+
+    base = load_config(None)
+    d = base.model_dump(exclude={"source"})
+    d["outputs"] = [
+        {"kind": "vmc", "name": "vmc", "host": "127.0.0.1", "udp_port": VMC_PORT},
+        {"kind": "websocket", "name": "websocket", "host": "127.0.0.1", "tcp_port": WS_PORT},
+    ]
+    d["preview"] = {**d["preview"], "port": 0}
+    base = validate_dict(d, str(out / "demo.toml"))
+    return replay_config(videos, base)
+
+
+def _fetch():
+    from mocapd.daemon.datasets import pose2sim_demo, pose2sim_videos
+
+    root = pose2sim_demo()
+    return root, pose2sim_videos()
+
+
+# ------------------------------------------------------------------ overlay
+def _shade_mesh(img: np.ndarray, uv: np.ndarray, z: np.ndarray, faces: np.ndarray, color=(80, 170, 255),
+                alpha: float = 0.45) -> None:
+    """Draw a mesh (projected vertices uv (V,2), camera depth z (V,)) with flat
+    shading and painter's ordering, blended over ``img`` in place."""
+    tri = uv[faces]  # (F, 3, 2)
+    zf = z[faces]
+    ok = (zf > 0.05).all(axis=1) & np.isfinite(tri).all(axis=(1, 2))
+    # back faces (clockwise in image) are skipped
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    area = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    keep = np.nonzero(ok & (np.abs(area) > 0.05))[0]
+    if keep.size == 0:
+        return
+    shade = np.clip(np.abs(area[keep]) / (np.percentile(np.abs(area[keep]), 90) + 1e-9), 0.35, 1.0)
+    order = keep[np.argsort(-zf[keep].mean(axis=1))]
+    shade_of = dict(zip(keep.tolist(), shade.tolist(), strict=True))
+    layer = img.copy()
+    h, w = img.shape[:2]
+    pts = np.round(tri * 4).astype(np.int32)  # 2 bits of sub-pixel precision
+    for f in order:
+        p = pts[f]
+        if (p[:, 0] < -4 * w).any() or (p[:, 0] > 8 * w).any() or (p[:, 1] < -4 * h).any() or (p[:, 1] > 8 * h).any():
+            continue
+        s = shade_of[int(f)]
+        cv2.fillConvexPoly(layer, p, tuple(int(c * s) for c in color), lineType=cv2.LINE_AA, shift=2)
+    cv2.addWeighted(layer, alpha, img, 1 - alpha, 0, dst=img)
+
+
+def draw_keypoints(img: np.ndarray, uv: np.ndarray, conf: np.ndarray, thr: float = 0.3, scale: float = 1.0) -> None:
+    p = uv * scale
+    for a, b in HALPE_BONES:
+        if conf[a] > thr and conf[b] > thr:
+            cv2.line(img, tuple(np.round(p[a]).astype(int)), tuple(np.round(p[b]).astype(int)), (40, 255, 40), 2,
+                     cv2.LINE_AA)
+    for i in np.nonzero(conf > thr)[0]:
+        cv2.circle(img, tuple(np.round(p[i]).astype(int)), 3, (0, 0, 255), -1, cv2.LINE_AA)
+
+
+def render_overlay(video: Path, run, view: str, camera_model, body, out_video: Path | None,
+                   out_sheet: Path | None, scale: float = 0.5, sheet_n: int = 12) -> dict:
+    """Keypoints, skeleton and the projected body mesh of each result over the
+    frames of ``view``; results are matched to frames by their file time."""
+    by_index: dict[int, object] = {}
+    cap = cv2.VideoCapture(str(video))
+    fps = cap.get(cv2.CAP_PROP_FPS) or 60.0
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    for r in run.results:
+        by_index.setdefault(int(round(r.timestamp_ns * fps / 1e9)) % max(n, 1), r)
+    writer = None
+    frames_out: list[np.ndarray] = []
+    drawn = meshes = 0
+    last = None
+    i = 0
+    while True:
+        ok, img = cap.read()
+        if not ok:
+            break
+        r = by_index.get(i, last)
+        last = r
+        small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        if r is not None:
+            if r.pose is not None and body is not None and camera_model is not None:
+                v = body.vertices(r.pose.pose_aa.reshape(1, 72), r.pose.betas, r.pose.trans_m[None], r.pose.scale)[0]
+                xc = camera_model.world_to_cam(v) if r.pose.frame == "world" else v
+                uv = camera_model.project_cam(xc) * scale
+                _shade_mesh(small, uv, xc[:, 2], np.asarray(body.faces))
+                meshes += 1
+            kp = r.keypoints.get(view)
+            if kp is not None:
+                draw_keypoints(small, kp.uv_px, kp.conf, scale=scale)
+                drawn += 1
+            label = f"{i:03d} {r.tracking or 'no person'}"
+        else:
+            label = f"{i:03d}"
+        cv2.putText(small, label, (10, 28), cv2.FONT_HERSHEY_SIMPLEX, 0.8, (255, 255, 255), 2, cv2.LINE_AA)
+        if out_video is not None:
+            if writer is None:
+                h, w = small.shape[:2]
+                writer = cv2.VideoWriter(str(out_video), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+            writer.write(small)
+        frames_out.append(small)
+        i += 1
+    cap.release()
+    if writer is not None:
+        writer.release()
+    if out_sheet is not None and frames_out:
+        idx = np.linspace(0, len(frames_out) - 1, min(sheet_n, len(frames_out))).round().astype(int)
+        tiles = [cv2.resize(frames_out[k], None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA) for k in idx]
+        cols = 6 if len(tiles) >= 6 else len(tiles)
+        while len(tiles) % cols:
+            tiles.append(np.zeros_like(tiles[0]))
+        rows = [np.hstack(tiles[k:k + cols]) for k in range(0, len(tiles), cols)]
+        cv2.imwrite(str(out_sheet), np.vstack(rows))
+    return {"frames": i, "with_keypoints": drawn, "with_mesh": meshes}
+
+
+# ------------------------------------------------------------------ main
+def main(args) -> int:
+    missing = missing_parts(args.multiview)
+    if missing:
+        print("mocapd demo cannot run the full pipeline yet; these parts are not built:", file=sys.stderr)
+        for m in missing:
+            print(f"  - {m}", file=sys.stderr)
+        print("(nothing was faked; run it again once they have landed)", file=sys.stderr)
+        return 3
+    from mocapd.calibration.formats import import_qca, save_calibration, to_y_up
+    from mocapd.daemon.replay import (
+        format_table,
+        results_to_arrays,
+        run_replay,
+        save_npz_deterministic,
+        summary_rows,
+    )
+    from mocapd.fitting.body_model import load_body_model
+
+    out = Path(args.out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    print("fetching the Pose2Sim demo footage (cached after the first run) ...", flush=True)
+    root, videos = _fetch()
+    qca = root / "calibration" / "Calib.qca.txt"
+    # the Qualisys world is z up; SMPL and the avatars want y up
+    cams_all = to_y_up(import_qca(qca))
+    used = videos if args.multiview else videos[:1]
+    cfg = demo_config(used, None, out)
+    names = [c.name for c in cfg.cameras]
+    ordered = list(cams_all.values())
+    calib = {n: ordered[i].__class__(n, ordered[i].K, ordered[i].dist, ordered[i].size_wh, ordered[i].R, ordered[i].t)
+             for i, n in enumerate(names)}
+    save_calibration(calib, out / "calibration.toml")
+    if not args.realtime:
+        cfg = cfg.model_copy(update={"cameras": [c.model_copy(update={"realtime": False}) for c in cfg.cameras]})
+    preview = None
+    if not args.no_preview:
+        try:
+            from mocapd.daemon.preview import PreviewServer
+
+            preview = PreviewServer.from_config(cfg.preview).start()
+            print(f"preview: {preview.url}", flush=True)
+        except Exception as e:  # the page is optional
+            print(f"(preview not available: {e})", flush=True)
+    print(f"replaying {len(used)} view(s) {names} ({'realtime' if args.realtime else 'every frame'}) -> "
+          f"VMC udp://127.0.0.1:{VMC_PORT}, WebSocket ws://127.0.0.1:{WS_PORT}", flush=True)
+    try:
+        run = run_replay(cfg, fast=not args.realtime, calibration=calib, out_recording=out / "demo.mcap",
+                         max_frames=args.max_frames, preview=preview)
+    finally:
+        if preview is not None:
+            preview.stop()
+    if not run.results:
+        raise MocapError("the demo processed no frame")
+    poses = save_npz_deterministic(out / "poses.npz", results_to_arrays(run.results, run.cameras))
+    rows = summary_rows(run)
+    if not args.no_video:
+        body = load_body_model(cfg.fitting.body)
+        info = render_overlay(used[0], run, names[0], calib[names[0]], body, out / "overlay.mp4",
+                              out / "contact_sheet.png")
+        rows.append(("overlay", f"{info['frames']} frames, {info['with_mesh']} with mesh, "
+                                f"{info['with_keypoints']} with keypoints"))
+    print("\nmocapd demo summary")
+    print(format_table(rows))
+    print(f"\nrecording: {run.recording}\nposes:     {poses}")
+    if not args.no_video:
+        print(f"overlay:   {out / 'overlay.mp4'}\nsheet:     {out / 'contact_sheet.png'}")
+    return 0
