@@ -1,0 +1,454 @@
+"""KAMA: analytic SMPL articulation from 26 3D keypoints (Iqbal et al. 2021, section 3.2).
+
+``kama(body, kp3d (26, 3), conf (26,), betas=None) -> (pose_aa (24, 3), scale, trans (3,))``
+
+Rules (paper eq. 1), applied per SMPL joint along the kinematic chain, with
+the rest keypoints ``Xbar`` of the body model (zero pose, given ``betas``) and
+the observed keypoints ``X`` (Halpe-26 order):
+
+- one child: the axis-angle between the rest bone and the observed bone
+  (eq. 2); the bone is the vector between the (confidence-weighted) mean of
+  its "from" keypoints and of its "to" keypoints;
+- several children: confidence-weighted Kabsch/SVD (eq. 3) between the rest
+  and observed keypoints of the joint's neighbourhood (centred);
+- childless or unobservable joints: zero.
+
+Global rotations become local ones along the chain (eq. 4), and the twist of
+every one-child joint about its rest bone is dropped by swing-twist
+decomposition (``rotations.swing_twist``: keep the swing). Unlike the paper,
+which decomposes after converting all joints at once, the chain is walked
+parent first, so every joint is computed against its parent's *twist-free*
+global rotation: dropping a parent's twist then cannot turn the child's bone
+away from its keypoint. Scale and translation come last, by Procrustes (eq. 5)
+between the articulated model's keypoints and the observed ones.
+
+The correspondence table (keypoints → SMPL joints, :data:`ONE_CHILD`,
+:data:`KABSCH`, :data:`SPLIT`, :data:`ZERO`) is documented in
+docs/architecture.md. Joints the 26 keypoints cannot see (spine split, wrists,
+hands, toes) are left at zero or shared equally (the minimum-norm choice,
+the same one the refinement's pull-to-rest prior makes).
+
+Missing keypoints (confidence 0, or NaN/inf coordinates) are never guessed:
+a rule whose keypoints are missing falls back to its parent's orientation
+(local zero); a Kabsch set with too few points falls back to the one-vector
+rule, then to the parent. The output is always finite.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+
+from mocapd.fitting.kinematics import Kinematics, ShapeState
+from mocapd.fitting.rotations import rotmat_between, rotmat_to_rotvec, rotvec_to_rotmat
+from mocapd.fitting.types import HALPE_INDEX, N_JOINTS, N_KP, SMPL_JOINTS
+
+__all__ = [
+    "kama",
+    "log_rotmat",
+    "Kama",
+    "KamaResult",
+    "kabsch",
+    "procrustes_scale_trans",
+    "swing_between",
+    "ONE_CHILD",
+    "KABSCH",
+    "SPLIT",
+    "ZERO",
+    "HINGE",
+]
+
+_H = HALPE_INDEX
+_J = {n: i for i, n in enumerate(SMPL_JOINTS)}
+
+
+def _k(*names: str) -> tuple[int, ...]:
+    return tuple(_H[n] for n in names)
+
+
+# --- correspondence table ----------------------------------------------------
+# Several children: Kabsch over a rigid-ish neighbourhood (global rotation).
+KABSCH: dict[int, tuple[int, ...]] = {
+    _J["pelvis"]: _k("hip", "l_hip", "r_hip", "neck"),  # hips give left-right, neck gives up
+    _J["spine3"]: _k("neck", "l_shoulder", "r_shoulder", "hip"),  # thorax; shared over SPLIT
+    _J["l_ankle"]: _k("l_ankle", "l_heel", "l_big_toe", "l_small_toe"),
+    _J["r_ankle"]: _k("r_ankle", "r_heel", "r_big_toe", "r_small_toe"),
+    _J["head"]: _k("head", "nose", "l_eye", "r_eye", "l_ear", "r_ear"),
+}
+# One child: bone from mean("from" keypoints) to mean("to" keypoints).
+ONE_CHILD: dict[int, tuple[tuple[int, ...], tuple[int, ...]]] = {
+    _J["l_hip"]: (_k("l_hip"), _k("l_knee")),
+    _J["r_hip"]: (_k("r_hip"), _k("r_knee")),
+    _J["l_knee"]: (_k("l_knee"), _k("l_ankle")),
+    _J["r_knee"]: (_k("r_knee"), _k("r_ankle")),
+    _J["neck"]: (_k("neck"), _k("l_ear", "r_ear")),
+    _J["l_collar"]: (_k("neck"), _k("l_shoulder")),
+    _J["r_collar"]: (_k("neck"), _k("r_shoulder")),
+    _J["l_shoulder"]: (_k("l_shoulder"), _k("l_elbow")),
+    _J["r_shoulder"]: (_k("r_shoulder"), _k("r_elbow")),
+    _J["l_elbow"]: (_k("l_elbow"), _k("l_wrist")),
+    _J["r_elbow"]: (_k("r_elbow"), _k("r_wrist")),
+}
+# Hinge twist (an addition to the paper): a hip's / shoulder's twist is not ambiguous when the
+# knee / elbow is bent — the limb plane fixes it. joint: (middle kp, end kp, hinge axis of the
+# child joint in the model frame; the normal of the bent limb's plane, thigh x shank).
+HINGE: dict[int, tuple[int, int, tuple[float, float, float]]] = {
+    _J["l_hip"]: (_H["l_knee"], _H["l_ankle"], (1.0, 0.0, 0.0)),
+    _J["r_hip"]: (_H["r_knee"], _H["r_ankle"], (1.0, 0.0, 0.0)),
+    _J["l_shoulder"]: (_H["l_elbow"], _H["l_wrist"], (0.0, -1.0, 0.0)),
+    _J["r_shoulder"]: (_H["r_elbow"], _H["r_wrist"], (0.0, 1.0, 0.0)),
+}
+# Below sin(bend) = 0.1 the hinge twist is not used (straight limb: twist really ambiguous),
+# fully used above 0.3, blended in between.
+_HINGE_SIN = (0.1, 0.3)
+# The pelvis→thorax rotation is shared equally by spine1, spine2, spine3.
+SPLIT: tuple[int, ...] = (_J["spine1"], _J["spine2"], _J["spine3"])
+# No keypoint sees these (toes bend, wrists, hands): zero, left to the refinement's prior.
+ZERO: tuple[int, ...] = tuple(
+    _J[n] for n in ("l_foot", "r_foot", "l_wrist", "r_wrist", "l_hand", "r_hand")
+)
+
+# Stages: joints whose parents are final before the stage starts.
+_STAGES: tuple[tuple[int, ...], ...] = (
+    (_J["l_hip"], _J["r_hip"], _J["neck"], _J["l_collar"], _J["r_collar"]),
+    (_J["l_knee"], _J["r_knee"], _J["l_shoulder"], _J["r_shoulder"], _J["head"]),
+    (_J["l_elbow"], _J["r_elbow"], _J["l_ankle"], _J["r_ankle"]),
+)
+
+
+# --- building blocks -----------------------------------------------------------
+def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, int]:
+    """Weighted Kabsch: rotation R minimising sum_i w_i |R (a_i - a_c) - (b_i - b_c)|^2.
+
+    a, b: (..., N, 3) point sets; w: (..., N) weights >= 0. Returns
+    ``(R (..., 3, 3), rank (...))`` where rank is the number of significant
+    singular values of the weighted cross-covariance (R is unique for rank >= 2;
+    for rank <= 1 it is still a rotation but not determined about the points'
+    line). Zero total weight gives identity and rank 0.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    w = np.asarray(w, dtype=np.float64)
+    ws = w.sum(-1, keepdims=True)
+    wn = w / np.where(ws > 0, ws, 1.0)
+    ac = a - np.einsum("...n,...nc->...c", wn, a)[..., None, :]
+    bc = b - np.einsum("...n,...nc->...c", wn, b)[..., None, :]
+    H = np.einsum("...n,...na,...nb->...ab", wn, ac, bc)  # sum w a b^T
+    U, S, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.swapaxes(-1, -2) @ U.swapaxes(-1, -2)))
+    d = np.where(d == 0, 1.0, d)
+    D = np.zeros(H.shape)
+    D[..., 0, 0] = 1.0
+    D[..., 1, 1] = 1.0
+    D[..., 2, 2] = d
+    R = Vt.swapaxes(-1, -2) @ D @ U.swapaxes(-1, -2)
+    s0 = S[..., 0]
+    rank = (S > 1e-9 * np.maximum(s0[..., None], 1e-300)).sum(-1) * (s0 > 1e-18)
+    R = np.where((ws[..., 0] > 0)[..., None, None], R, np.eye(3))
+    return R, np.asarray(rank)
+
+
+def swing_between(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Shortest rotation taking direction a onto direction b (eq. 2), both (n, 3).
+
+    Returns ``(R (n, 3, 3), aa (n, 3))``. This is the twist-free (swing) part
+    about ``a`` of any rotation that maps a to b, i.e. what
+    ``rotations.swing_twist`` keeps; closed form ``R = c I + [v]x + v v^T/(1+c)``
+    (v = a x b, c = a . b for unit a, b). Antiparallel or zero inputs go through
+    ``rotations.rotmat_between``.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    na = np.sqrt(np.einsum("ni,ni->n", a, a))
+    nb = np.sqrt(np.einsum("ni,ni->n", b, b))
+    au = a / np.where(na > 0, na, 1.0)[:, None]
+    bu = b / np.where(nb > 0, nb, 1.0)[:, None]
+    v = np.empty_like(au)
+    v[:, 0] = au[:, 1] * bu[:, 2] - au[:, 2] * bu[:, 1]
+    v[:, 1] = au[:, 2] * bu[:, 0] - au[:, 0] * bu[:, 2]
+    v[:, 2] = au[:, 0] * bu[:, 1] - au[:, 1] * bu[:, 0]
+    c = np.einsum("ni,ni->n", au, bu)
+    bad = (c < -1.0 + 1e-9) | (na <= 0) | (nb <= 0)
+    k = 1.0 / np.where(bad, 1.0, 1.0 + c)
+    n = a.shape[0]
+    R = np.zeros((n, 9))
+    R[:, 0] = c
+    R[:, 4] = c
+    R[:, 8] = c
+    R[:, 1] = -v[:, 2]
+    R[:, 2] = v[:, 1]
+    R[:, 3] = v[:, 2]
+    R[:, 5] = -v[:, 0]
+    R[:, 6] = -v[:, 1]
+    R[:, 7] = v[:, 0]
+    R = R.reshape(n, 3, 3) + k[:, None, None] * (v[:, :, None] * v[:, None, :])
+    s = np.sqrt(np.einsum("ni,ni->n", v, v))
+    ang = np.arctan2(s, c)
+    # aa = angle * v / |v|; for small s, angle/s -> 1 (+ s^2/6)
+    f = np.where(s > 1e-8, ang / np.where(s > 1e-8, s, 1.0), 1.0 + s * s / 6.0)
+    aa = v * f[:, None]
+    if bad.any():
+        Rb = rotmat_between(
+            np.where(bad[:, None], a, 1.0)[bad], np.where(bad[:, None], b, 1.0)[bad]
+        )
+        R[bad] = Rb
+        aa[bad] = rotmat_to_rotvec(Rb)
+    return R, aa
+
+
+def procrustes_scale_trans(
+    model: np.ndarray, obs: np.ndarray, w: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """Weighted scale and translation (no rotation) minimising
+    ``sum_k w_k |s model_k + t - obs_k|^2`` (paper eq. 5). (N, 3), (N, 3), (N,).
+
+    Fewer than 2 weighted points: s = 1 and t aligns the weighted centroids (or 0).
+    A non-positive optimal scale (degenerate input) is replaced by 1.
+    """
+    w = np.asarray(w, dtype=np.float64)
+    ws = w.sum()
+    if ws <= 0:
+        return 1.0, np.zeros(3)
+    mu_m = w @ model / ws
+    mu_o = w @ obs / ws
+    if np.count_nonzero(w > 0) < 2:
+        return 1.0, mu_o - mu_m
+    dm = model - mu_m
+    do = obs - mu_o
+    den = float(w @ np.einsum("ni,ni->n", dm, dm))
+    s = float(w @ np.einsum("ni,ni->n", dm, do)) / den if den > 1e-18 else 1.0
+    if not np.isfinite(s) or s <= 1e-6:
+        s = 1.0
+    return s, mu_o - s * mu_m
+
+
+def sanitize(kp3d, conf, min_conf: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Copies with non-finite keypoints (or non-finite / <= min_conf confidence) set to
+    position 0 and confidence 0; confidences clipped to [0, 1]."""
+    x = np.array(kp3d, dtype=np.float64).reshape(N_KP, 3)
+    c = np.array(conf, dtype=np.float64).reshape(N_KP)
+    ok = np.isfinite(x).all(-1) & np.isfinite(c) & (c > min_conf)
+    c = np.where(ok, np.clip(c, 0.0, 1.0), 0.0)
+    x[~ok] = 0.0
+    return x, c
+
+
+@dataclass(frozen=True)
+class KamaResult:
+    """pose_aa (24, 3) local axis-angle; scale; trans (3,); kp_model (26, 3) the
+    fitted model keypoints (posed, placed); determined (24,) bool: joints whose
+    rotation came from keypoints (False = zero / fallback)."""
+
+    pose_aa: np.ndarray
+    scale: float
+    trans: np.ndarray
+    kp_model: np.ndarray
+    determined: np.ndarray
+
+
+class Kama:
+    """KAMA for one body model (precomputes the rest keypoints and index tables)."""
+
+    def __init__(self, body, kin: Kinematics | None = None, hinge_twist: bool = True) -> None:
+        self.body = body
+        self.hinge_twist = bool(hinge_twist)
+        self.kin = kin or Kinematics(body)
+        self.parents = self.kin.parents
+        self._shape_cache: tuple[bytes, ShapeState, np.ndarray] | None = None
+        # Kabsch sets padded to 6 points
+        self._kab_joints = np.array(list(KABSCH), dtype=np.int64)
+        P = max(len(v) for v in KABSCH.values())
+        idx = np.zeros((len(KABSCH), P), dtype=np.int64)
+        msk = np.zeros((len(KABSCH), P))
+        for r, pts in enumerate(KABSCH.values()):
+            idx[r, : len(pts)] = pts
+            msk[r, : len(pts)] = 1.0
+        self._kab_idx, self._kab_mask = idx, msk
+        self._kab_row = {j: r for r, j in enumerate(KABSCH)}
+        # one-child from/to as weight matrices over keypoints (rows: joints)
+        self._oc_joints = np.array(list(ONE_CHILD), dtype=np.int64)
+        Wf = np.zeros((len(ONE_CHILD), N_KP))
+        Wt = np.zeros((len(ONE_CHILD), N_KP))
+        for r, (fr, to) in enumerate(ONE_CHILD.values()):
+            Wf[r, list(fr)] = 1.0
+            Wt[r, list(to)] = 1.0
+        self._oc_from, self._oc_to = Wf, Wt
+        self._oc_row = {j: r for r, j in enumerate(ONE_CHILD)}
+
+    def _shape(self, betas) -> tuple[ShapeState, np.ndarray]:
+        key = b"" if betas is None else np.asarray(betas, np.float64).tobytes()
+        if self._shape_cache is None or self._shape_cache[0] != key:
+            sh = self.kin.shape(betas)
+            self._shape_cache = (key, sh, self.kin.rest_keypoints(sh))
+        return self._shape_cache[1], self._shape_cache[2]
+
+    # ------------------------------------------------------------------ rules
+    def _kabsch_rows(self, rows: list[int], X, Xbar, c):
+        """Global rotations for Kabsch rows; (R (n,3,3), ok (n,)) with the 2-point
+        fallback applied (ok False = nothing usable)."""
+        idx = self._kab_idx[rows]
+        w = self._kab_mask[rows] * c[idx]
+        R, rank = kabsch(Xbar[idx], X[idx], w)
+        ok = rank >= 2
+        for r in np.nonzero(~ok)[0]:
+            pts = idx[r][w[r] > 0]
+            if pts.size >= 2:  # one vector: first → farthest confident point
+                dist = ((X[pts[1:]] - X[pts[0]]) ** 2).sum(-1)
+                a, b = pts[0], pts[1:][np.argmax(dist)]
+                R[r] = swing_between((Xbar[b] - Xbar[a])[None], (X[b] - X[a])[None])[0][0]
+                ok[r] = True
+        return R, ok
+
+    def _hinge(self, oc, L, a_, good, Gp, d_rest, X, Xbar, c) -> None:
+        """Replace the dropped twist of hinge-limb roots (in place) by the twist that puts
+        the observed limb plane's normal on the child's hinge axis (see HINGE)."""
+        rows = [n for n, j in enumerate(oc) if j in HINGE and good[n]]
+        rows = [n for n in rows if c[HINGE[oc[n]][0]] > 0 and c[HINGE[oc[n]][1]] > 0]
+        if not rows:
+            return
+        mid = np.array([HINGE[oc[n]][0] for n in rows])
+        end = np.array([HINGE[oc[n]][1] for n in rows])
+        h = np.array([HINGE[oc[n]][2] for n in rows])
+        u = d_rest[rows] / np.sqrt(np.einsum("ni,ni->n", d_rest[rows], d_rest[rows]))[:, None]
+        Gsw = Gp[rows] @ L[rows]
+        d2 = X[end] - X[mid]
+        d2 /= np.maximum(np.sqrt(np.einsum("ni,ni->n", d2, d2)), 1e-18)[:, None]
+        d = np.einsum("nba,nb->na", Gsw, d2)  # observed child bone in the swing-only frame
+        r = Xbar[end] - Xbar[mid]
+        r /= np.maximum(np.sqrt(np.einsum("ni,ni->n", r, r)), 1e-18)[:, None]
+        # how far the observed child bone leaves the bone axis (0 = straight limb: ambiguous)
+        sinb = np.sqrt(np.einsum("ni,ni->n", np.cross(u, d), np.cross(u, d)))
+        w = np.clip((sinb - _HINGE_SIN[0]) / (_HINGE_SIN[1] - _HINGE_SIN[0]), 0.0, 1.0)
+        if not np.any(w > 0):
+            return
+        tau = _hinge_twist_angle(u, h, d, r) * w
+        Lt = L[rows] @ rotvec_to_rotmat(u * tau[:, None])
+        L[rows] = Lt
+        a_[rows] = log_rotmat(Lt)
+
+    def __call__(self, kp3d, conf, betas=None, min_conf: float = 0.0) -> KamaResult:
+        X, c = sanitize(kp3d, conf, min_conf)
+        sh, Xbar = self._shape(betas)
+        par = self.parents
+        G = np.empty((N_JOINTS, 3, 3))
+        aa = np.zeros((N_JOINTS, 3))
+        det = np.zeros(N_JOINTS, dtype=bool)
+        # 1. every Kabsch rotation at once: they are global and need no parent
+        Rk, okk = self._kabsch_rows(list(range(len(self._kab_joints))), X, Xbar, c)
+        kab = {int(j): (Rk[r], bool(okk[r])) for r, j in enumerate(self._kab_joints)}
+        R0, ok0 = kab[0]
+        G[0] = R0 if ok0 else np.eye(3)
+        det[0] = ok0
+        # 2. thorax: the pelvis→thorax rotation shared equally over spine1..3
+        Rt, okt = kab[SPLIT[-1]]
+        if okt:
+            rel = log_rotmat((G[0].T @ Rt)[None])[0] / len(SPLIT)
+            Ls = rotvec_to_rotmat(rel)
+            det[list(SPLIT)] = True
+        else:
+            rel, Ls = np.zeros(3), np.eye(3)
+        for j in SPLIT:
+            aa[j] = rel
+            G[j] = G[par[j]] @ Ls
+        # 3. stages along the chain (parents final before each stage)
+        kab_local = []
+        for stage in _STAGES:
+            oc = [j for j in stage if j in self._oc_row]
+            if oc:
+                r = [self._oc_row[j] for j in oc]
+                wf = self._oc_from[r] * c
+                wt = self._oc_to[r] * c
+                sf, st = wf.sum(1), wt.sum(1)
+                good = (sf > 0) & (st > 0)
+                wf /= np.where(sf > 0, sf, 1.0)[:, None]
+                wt /= np.where(st > 0, st, 1.0)[:, None]
+                d_obs = wt @ X - wf @ X
+                d_rest = wt @ Xbar - wf @ Xbar
+                good &= np.einsum("ni,ni->n", d_obs, d_obs) > 1e-12
+                Gp = G[par[oc]]
+                # the observed bone in the (twist-free) parent frame; the swing onto it is
+                # the local rotation with its twist about the rest bone dropped.
+                t_loc = np.einsum("nba,nb->na", Gp, d_obs)
+                L, a_ = swing_between(d_rest, t_loc)
+                L[~good] = np.eye(3)
+                a_[~good] = 0.0
+                if self.hinge_twist:
+                    self._hinge(oc, L, a_, good, Gp, d_rest, X, Xbar, c)
+                G[oc] = Gp @ L
+                aa[oc] = a_
+                det[oc] = good
+            for j in stage:
+                if j in self._kab_row:
+                    Rj, okj = kab[j]
+                    G[j] = Rj if okj else G[par[j]]
+                    det[j] = okj
+                    if okj:
+                        kab_local.append(j)
+        # 4. locals of the Kabsch joints (and the root), one batched log
+        lj = np.array([0] + kab_local)
+        loc = np.einsum("nba,nbc->nac", G[par[lj[1:]]], G[lj[1:]])
+        logs = log_rotmat(np.concatenate([G[:1], loc]))
+        aa[lj] = logs
+        # 5. Procrustes scale and translation on the articulated model's keypoints
+        kp = self.kin.forward(aa, sh).kp
+        s, t = procrustes_scale_trans(kp, X, c)
+        return KamaResult(aa, s, t, s * kp + t, det)
+
+
+def _hinge_twist_angle(u, h, d, r):
+    """Twist tau about the unit bone u (n, 3) after which the child's observed unit bone d
+    is reachable from its rest bone r by a rotation about the hinge axis h alone:
+    ``h . R_u(-tau) d = h . r``, i.e. ``A cos tau + B sin tau = D`` (the smaller |tau|
+    of the two solutions; 0 when the rest pose already satisfies it)."""
+    hu = np.einsum("ni,ni->n", h, u)
+    ud = np.einsum("ni,ni->n", u, d)
+    A = np.einsum("ni,ni->n", h, d) - hu * ud
+    B = -np.einsum("ni,ni->n", h, np.cross(u, d))
+    D = np.einsum("ni,ni->n", h, r) - hu * ud
+    rho = np.sqrt(A * A + B * B)
+    phi0 = np.arctan2(B, A)
+    dl = np.arccos(np.clip(D / np.maximum(rho, 1e-12), -1.0, 1.0))
+    t1 = np.angle(np.exp(1j * (phi0 + dl)))
+    t2 = np.angle(np.exp(1j * (phi0 - dl)))
+    return np.where(np.abs(t1) <= np.abs(t2), t1, t2)
+
+
+def log_rotmat(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices (n, 3, 3) -> rotation vectors (n, 3), fast path.
+
+    angle = atan2(|v|, (tr - 1)/2) with v the skew part (= sin(angle) axis),
+    aa = angle / sin(angle) * v (Taylor 1 + angle^2/6 near 0). Within 1e-3 rad
+    of pi the axis is ill-conditioned there and ``rotations.rotmat_to_rotvec``
+    is used instead.
+    """
+    v = 0.5 * np.stack(
+        [R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1
+    )
+    sn = np.sqrt(np.einsum("ni,ni->n", v, v))
+    cs = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
+    ang = np.arctan2(sn, cs)
+    f = np.where(sn > 1e-8, ang / np.where(sn > 1e-8, sn, 1.0), 1.0 + ang * ang / 6.0)
+    out = v * f[:, None]
+    near_pi = ang > np.pi - 1e-3
+    if near_pi.any():
+        out[near_pi] = rotmat_to_rotvec(R[near_pi])
+    return out
+
+
+_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def kama(body, kp3d, conf, betas=None) -> tuple[np.ndarray, float, np.ndarray]:
+    """KAMA articulation of ``body`` to keypoints ``kp3d`` (26, 3) with ``conf`` (26,).
+
+    Returns ``(pose_aa (24, 3), scale, trans (3,))`` such that
+    ``body.keypoints(pose_aa, betas, trans, scale)`` approximates ``kp3d``.
+    Keypoints with confidence 0 or non-finite coordinates are ignored.
+    """
+    k = _CACHE.get(body)
+    if k is None:
+        k = _CACHE[body] = Kama(body)
+    r = k(kp3d, conf, betas)
+    return r.pose_aa, r.scale, r.trans

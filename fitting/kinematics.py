@@ -1,0 +1,218 @@
+"""Differentiable O(joints) forward kinematics of a body model, for KAMA and the refinement.
+
+:class:`Kinematics` evaluates the same keypoints as
+``BodyModel.keypoints`` (it reuses the model's precomputed
+``kp_pairs`` — the fixed joint-frame keypoint offsets) and, on request, their
+analytic Jacobians with respect to the local axis-angle pose ``theta`` (24, 3)
+and the shape ``betas`` (B,). It is written for one frame at a time and for
+speed: a handful of batched numpy calls per evaluation, no per-vertex work.
+
+Derivation (all in model space, before ``scale`` and ``trans``):
+
+1. ``R_j = exp(theta_j)``; global rotations ``G_j = G_p(j) R_j`` (by tree level);
+   posed joints ``g = Anc @ (Gpar @ o)`` with ``o_j = J_j - J_p(j)`` (``o_0 = J_0``),
+   ``Gpar_j = G_p(j)`` (identity for the root) and ``Anc[j, a] = 1`` when ``a`` is
+   ``j`` or one of its ancestors.
+2. Keypoint ``k`` is a sum over (keypoint, joint) pairs ``n = (k, i)``:
+   ``term_n = G_i q_n + c_n g_i`` with ``q_n = p_n - c_n J_i``.
+3. Pose Jacobian: perturbing ``theta_a`` by ``d`` turns joint ``a``'s subtree
+   about ``g_a`` by the world rotation vector ``w = G_a Jr(theta_a) d``
+   (``Jr`` = right Jacobian of SO(3): ``exp(theta + d) = exp(theta) exp(Jr d)``),
+   so ``d term_n = w x (term_n - c_n g_a)`` for every ancestor-or-self ``a`` of
+   ``i``; summed per (keypoint, joint) combination into a lever ``L_ka`` and
+   ``dkp_k/dtheta_a = -[L_ka]x G_a Jr(theta_a)``.
+4. Shape Jacobian: ``q_n`` and ``o_j`` are linear in betas, so
+   ``dkp_k/dbeta = sum_n G_i dq_n + c_n dg_i`` with ``dg = Anc @ (Gpar @ dO)``.
+
+Pose blend shapes (``posedirs``, SMPL files only) enter the keypoint values
+exactly; their (small) contribution to the Jacobian is left out, so with a
+posedirs model the Gauss-Newton steps are slightly inexact (still converge).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mocapd.fitting.rotations import rotvec_to_rotmat
+from mocapd.fitting.types import N_JOINTS, N_KP
+
+__all__ = ["Kinematics", "ShapeState", "FKState", "right_jacobian"]
+
+_EYE3 = np.eye(3)
+
+
+def right_jacobian(theta: np.ndarray) -> np.ndarray:
+    """Right Jacobian of SO(3) at rotation vectors (n, 3) -> (n, 3, 3).
+
+    ``Jr = I - (1 - cos t)/t^2 K + (t - sin t)/t^3 K^2``, K = [theta]x; Taylor
+    branch below 1e-4 rad (``1/2 - t^2/24`` and ``1/6 - t^2/120``).
+    """
+    t2 = np.einsum("ni,ni->n", theta, theta)
+    t = np.sqrt(t2)
+    small = t < 1e-4
+    ts = np.where(small, 1.0, t)
+    a = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(ts)) / (ts * ts))
+    b = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - np.sin(ts)) / (ts * ts * ts))
+    K = _skew(theta)
+    return _EYE3 - a[:, None, None] * K + b[:, None, None] * (K @ K)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(n, 3) -> (n, 3, 3) cross-product matrices (flat-index fill, faster than stacking)."""
+    n = v.shape[0]
+    S = np.zeros((n, 9))
+    S[:, 1] = -v[:, 2]
+    S[:, 2] = v[:, 1]
+    S[:, 3] = v[:, 2]
+    S[:, 5] = -v[:, 0]
+    S[:, 6] = -v[:, 1]
+    S[:, 7] = v[:, 0]
+    return S.reshape(n, 3, 3)
+
+
+@dataclass
+class ShapeState:
+    """Rest quantities for one ``betas``: J (24, 3) rest joints, o (24, 3) bone
+    offsets (o_0 = J_0), q (N, 3) pair offsets ``p - c J``, betas (B,)."""
+
+    betas: np.ndarray
+    J: np.ndarray
+    o: np.ndarray
+    q: np.ndarray
+
+
+@dataclass
+class FKState:
+    """One evaluation: R, G (24, 3, 3) local/global rotations, g (24, 3) posed
+    joints, kp (26, 3) keypoints (model space); with ``jac``: ``J_theta``
+    (26, 3, 72) and ``J_beta`` (26, 3, B)."""
+
+    R: np.ndarray
+    G: np.ndarray
+    g: np.ndarray
+    kp: np.ndarray
+    J_theta: np.ndarray | None = None
+    J_beta: np.ndarray | None = None
+
+
+class Kinematics:
+    """Fast keypoints and Jacobians of a :class:`~mocapd.fitting.body_model.BodyModel`."""
+
+    def __init__(self, body) -> None:
+        self.body = body
+        par = np.asarray(body.parents, dtype=np.int64)
+        self.parents = par
+        self.n_betas = int(body.n_betas)
+        pr = body.kp_pairs
+        self.kp_idx = np.asarray(pr.kp_index, dtype=np.int64)
+        self.j_idx = np.asarray(pr.joint_index, dtype=np.int64)
+        self.c = np.asarray(pr.c, dtype=np.float64)
+        self.p_t = np.asarray(pr.p_template, dtype=np.float64)
+        self.p_d = np.asarray(pr.p_dirs, dtype=np.float64)
+        self.p_pose = None if pr.p_posedirs is None else np.asarray(pr.p_posedirs, np.float64)
+        self.scatter = np.asarray(pr.scatter, dtype=np.float64)
+        self.J0 = np.asarray(body.rest_joints(None), dtype=np.float64)
+        self.Jdirs = np.einsum("jv,vcb->jcb", body.J_regressor, body.shapedirs)  # (24, 3, B)
+        # tree levels (joints of equal depth are independent given their parents)
+        depth = np.zeros(N_JOINTS, dtype=np.int64)
+        for j in range(1, N_JOINTS):
+            depth[j] = depth[par[j]] + 1
+        self.levels = [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
+        anc = np.zeros((N_JOINTS, N_JOINTS))
+        for j in range(N_JOINTS):
+            a = j
+            while a >= 0:
+                anc[j, a] = 1.0
+                a = par[a] if a > 0 else -1
+        self.anc = anc
+        self.par_or_root = np.where(par < 0, 0, par)
+        # bone-offset shape directions dO (24, 3, B): dO_0 = Jdirs_0, dO_j = Jdirs_j - Jdirs_p
+        dO = self.Jdirs.copy()
+        dO[1:] -= self.Jdirs[par[1:]]
+        self.dO = dO
+        # pair offsets' shape directions dq_n = p_dirs_n - c_n Jdirs_i (constant)
+        self.dq = self.p_d - self.c[:, None, None] * self.Jdirs[self.j_idx]
+        # (keypoint, ancestor) combinations for the pose Jacobian
+        combos: dict[tuple[int, int], int] = {}
+        rows, cols = [], []
+        for n, (k, i) in enumerate(zip(self.kp_idx, self.j_idx, strict=True)):
+            for a in np.nonzero(anc[i])[0]:
+                key = (int(k), int(a))
+                if key not in combos:
+                    combos[key] = len(combos)
+                rows.append(combos[key])
+                cols.append(n)
+        M = np.zeros((len(combos), self.c.size))
+        M[rows, cols] = 1.0
+        self.combo_sum = M  # (KA, N)
+        self.combo_k = np.array([k for k, _ in combos], dtype=np.int64)
+        self.combo_a = np.array([a for _, a in combos], dtype=np.int64)
+        self.combo_c = M @ self.c  # (KA,)
+        self._rest_shape = self.shape(None)
+
+    # ------------------------------------------------------------------ shape
+    def shape(self, betas) -> ShapeState:
+        """Rest quantities for ``betas`` ((B',) padded with zeros, or None)."""
+        b = np.zeros(self.n_betas)
+        if betas is not None:
+            bb = np.asarray(betas, dtype=np.float64).ravel()
+            b[: bb.size] = bb[: self.n_betas]
+        J = self.J0 + self.Jdirs @ b
+        o = J.copy()
+        o[1:] -= J[self.parents[1:]]
+        q = self.p_t + self.p_d @ b - self.c[:, None] * J[self.j_idx]
+        return ShapeState(b, J, o, q)
+
+    @property
+    def rest_shape(self) -> ShapeState:
+        return self._rest_shape
+
+    def rest_keypoints(self, shape: ShapeState | None = None) -> np.ndarray:
+        """Zero-pose keypoints (26, 3), model space."""
+        s = shape or self._rest_shape
+        return self.scatter @ (s.q + self.c[:, None] * s.J[self.j_idx])
+
+    # ---------------------------------------------------------------- forward
+    def chain(self, R: np.ndarray) -> np.ndarray:
+        """Local rotations (24, 3, 3) -> global rotations (24, 3, 3)."""
+        G = np.empty_like(R)
+        G[0] = R[0]
+        par = self.parents
+        for lv in self.levels:
+            G[lv] = G[par[lv]] @ R[lv]
+        return G
+
+    def forward(self, theta: np.ndarray, shape: ShapeState | None = None, jac: bool = False,
+                jac_beta: bool = False) -> FKState:  # fmt: skip
+        """Keypoints (and Jacobians) for local axis-angle ``theta`` (24, 3)."""
+        s = shape or self._rest_shape
+        theta = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
+        R = rotvec_to_rotmat(theta)
+        G = self.chain(R)
+        Gpar = G[self.par_or_root].copy()
+        Gpar[0] = _EYE3
+        g = self.anc @ np.einsum("jab,jb->ja", Gpar, s.o)
+        q = s.q
+        if self.p_pose is not None:
+            pf = (R[1:] - _EYE3).reshape(-1)
+            q = q + self.p_pose @ pf
+        ji = self.j_idx
+        term = np.einsum("nab,nb->na", G[ji], q) + self.c[:, None] * g[ji]  # (N, 3)
+        kp = self.scatter @ term
+        st = FKState(R, G, g, kp)
+        if jac:
+            ca = self.combo_a
+            lever = self.combo_sum @ term - self.combo_c[:, None] * g[ca]  # (KA, 3)
+            Mw = G @ right_jacobian(theta)  # (24, 3, 3): dtheta -> world rotation vector
+            Jc = -_skew(lever) @ Mw[ca]  # (KA, 3, 3)
+            J4 = np.zeros((N_KP, N_JOINTS, 3, 3))
+            J4[self.combo_k, ca] = Jc
+            st.J_theta = J4.transpose(0, 2, 1, 3).reshape(N_KP, 3, N_JOINTS * 3)
+        if jac_beta:
+            X = Gpar @ self.dO  # (24, 3, B)
+            dg = np.einsum("ja,acb->jcb", self.anc, X)
+            dterm = G[ji] @ self.dq + self.c[:, None, None] * dg[ji]  # (N, 3, B)
+            st.J_beta = np.einsum("kn,ncb->kcb", self.scatter, dterm)
+        return st

@@ -1,0 +1,304 @@
+"""An open pose prior: anatomical joint limits in swing-twist form plus a small pull to rest.
+
+SMPLify's GMM and VPoser carry non-commercial licences; this prior is built
+only from published clinical ranges of motion (ROM):
+
+- American Academy of Orthopaedic Surgeons, *Joint Motion: Method of
+  Measuring and Recording* (AAOS, 1965; reprinted 1988) and Greene &
+  Heckman, *The Clinical Measurement of Joint Motion* (AAOS, 1994): shoulder,
+  elbow, forearm, wrist, hip, knee, ankle, toe, cervical and thoracolumbar
+  spine ranges;
+- Soucie J.M. et al., "Range of motion measurements: reference values and a
+  database for comparison studies", *Haemophilia* 17(3):500-507, 2011
+  (healthy males/females 2-69 y): hip, knee, ankle, shoulder, elbow, wrist
+  means, used to check the AAOS values;
+- Ludewig P.M. et al., "Motion of the shoulder complex during multiplanar
+  humeral elevation", *J Bone Joint Surg Am* 91(2):378-389, 2009: clavicle
+  elevation / protraction / axial rotation (for SMPL's collar joints).
+
+How a range becomes a limit. SMPL poses are local rotations in the model's
+frame (x = body left, y = up, z = forward; T-pose). Each joint gets a twist
+axis (the model axis along its bone: y for spine, neck and legs, x for
+arms, z for the ankle's foot bone) and the local rotation is split as
+``R = swing @ twist`` (``rotations.swing_twist``'s convention): the twist
+angle ``tau`` about that axis and the swing rotation vector ``s``
+perpendicular to it, whose components ``(s1, s2)`` are rotations about the two
+other model axes (in the cyclic order after the twist axis). Limits:
+
+- twist: ``lo <= tau <= hi``; penalty ``max(0, tau - hi)^2 + max(0, lo - tau)^2``;
+- swing: an ellipse per quadrant, semi-axes from the two ranges (``hi`` for a
+  positive component, ``-lo`` for a negative one), ``e = |(s1/A1, s2/A2)|``,
+  penalty ``max(0, e - 1)^2`` (dimensionless; C1 across quadrants);
+- pull to rest: ``w_rest * |theta_j|^2`` — tiny, it only decides the degrees of
+  freedom the keypoints do not (twists, spine split, wrists, hands).
+
+Where SMPL splits one anatomical range over several joints (thoracolumbar
+spine over spine1..3, cervical spine over neck and head), each joint gets its
+share. Ranges are in degrees in :data:`LIMITS_DEG` as ``(lo, hi)`` about the
+model's x, y and z axes; the twist axis entry is the twist range. Signs
+follow the right-hand rule in the model frame (e.g. hip flexion is a
+negative x rotation, knee flexion a positive one; the left side's abduction
+is +z for the hip and shoulder, the right side's −z). The table, its sources
+and the sign conventions are repeated in docs/architecture.md.
+
+Everything is analytic: residuals and their Jacobian with respect to the
+axis-angle pose (chain rule through the quaternion and the swing-twist
+split), for Gauss-Newton and for Adam gradients (``2 J^T r``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mocapd.fitting.types import N_JOINTS, SMPL_JOINTS
+
+__all__ = ["LIMITS_DEG", "TWIST_AXIS", "PosePrior", "swing_twist_params", "sample_limited_poses"]
+
+# joint: (twist axis 0/1/2, ((lo, hi) about x, (lo, hi) about y, (lo, hi) about z)) in degrees.
+# Sources per line: AAOS 1965/1994 unless noted; "/3" and "/2" = share of a multi-joint range.
+LIMITS_DEG: dict[str, tuple[int, tuple[tuple[float, float], ...]]] = {
+    # thoracolumbar: flexion 80, extension 25, lateral bending 35, rotation 45 (AAOS), /3
+    "spine1": (1, ((-8.3, 26.7), (-15.0, 15.0), (-11.7, 11.7))),
+    "spine2": (1, ((-8.3, 26.7), (-15.0, 15.0), (-11.7, 11.7))),
+    "spine3": (1, ((-8.3, 26.7), (-15.0, 15.0), (-11.7, 11.7))),
+    # cervical: flexion 45, extension 45, lateral 45, rotation 60 (AAOS), /2 neck + head
+    "neck": (1, ((-22.5, 22.5), (-30.0, 30.0), (-22.5, 22.5))),
+    "head": (1, ((-22.5, 22.5), (-30.0, 30.0), (-22.5, 22.5))),
+    # hip: flexion 120 (-x), extension 30, abduction 45, adduction 30, int/ext rotation 45
+    # (AAOS; Soucie 2011: flexion 120-130)
+    "l_hip": (1, ((-120.0, 30.0), (-45.0, 45.0), (-30.0, 45.0))),
+    "r_hip": (1, ((-120.0, 30.0), (-45.0, 45.0), (-45.0, 30.0))),
+    # knee: flexion 135 (+x) (Soucie 2011: 136-145), hyperextension 5; tibial rotation ~20; varus/valgus ~5
+    "l_knee": (1, ((-5.0, 145.0), (-20.0, 20.0), (-5.0, 5.0))),
+    "r_knee": (1, ((-5.0, 145.0), (-20.0, 20.0), (-5.0, 5.0))),
+    # ankle (foot bone along +z): plantarflexion 50 (+x), dorsiflexion 20; inversion 35 / eversion 15
+    # about the foot axis (twist, z); forefoot ab/adduction ~25 (y)
+    "l_ankle": (2, ((-20.0, 50.0), (-25.0, 25.0), (-35.0, 15.0))),
+    "r_ankle": (2, ((-20.0, 50.0), (-25.0, 25.0), (-15.0, 35.0))),
+    # toes (MTP): extension 70 (-x), flexion 45
+    "l_foot": (2, ((-70.0, 45.0), (-10.0, 10.0), (-10.0, 10.0))),
+    "r_foot": (2, ((-70.0, 45.0), (-10.0, 10.0), (-10.0, 10.0))),
+    # clavicle (Ludewig 2009): elevation ~30-45 (left +z), depression 10, protraction/retraction ~25 (y),
+    # axial rotation ~30 (x)
+    "l_collar": (0, ((-30.0, 30.0), (-25.0, 25.0), (-10.0, 45.0))),
+    "r_collar": (0, ((-30.0, 30.0), (-25.0, 25.0), (-45.0, 10.0))),
+    # shoulder from T-pose (arm along +x at 90 abduction): abduction 180 / adduction 45 from arm-down
+    # -> z in [-135, 90] (left); horizontal flexion 135 (-y, left) / extension 45; rotation 70 int / 90 ext
+    "l_shoulder": (0, ((-90.0, 90.0), (-135.0, 45.0), (-135.0, 90.0))),
+    "r_shoulder": (0, ((-90.0, 90.0), (-45.0, 135.0), (-90.0, 135.0))),
+    # elbow: flexion 150 (-y left, +y right; Soucie 2011: 145-150), hyperextension 5; pronation /
+    # supination 80 (forearm, carried by SMPL's elbow twist); carrying angle ~10
+    "l_elbow": (0, ((-80.0, 80.0), (-150.0, 5.0), (-10.0, 10.0))),
+    "r_elbow": (0, ((-80.0, 80.0), (-5.0, 150.0), (-10.0, 10.0))),
+    # wrist: flexion 80 (-z left), extension 70; radial 20 / ulnar 30 deviation (y); little twist
+    "l_wrist": (0, ((-20.0, 20.0), (-30.0, 30.0), (-80.0, 70.0))),
+    "r_wrist": (0, ((-20.0, 20.0), (-30.0, 30.0), (-70.0, 80.0))),
+    # hand (SMPL's knuckle joint: finger curl ~90 MCP flexion, AAOS)
+    "l_hand": (0, ((-15.0, 15.0), (-15.0, 15.0), (-90.0, 30.0))),
+    "r_hand": (0, ((-15.0, 15.0), (-15.0, 15.0), (-30.0, 90.0))),
+}
+
+TWIST_AXIS = np.array(
+    [LIMITS_DEG[n][0] if n in LIMITS_DEG else 1 for n in SMPL_JOINTS], dtype=np.int64
+)
+
+
+def _tables():
+    lo = np.zeros((N_JOINTS, 3))
+    hi = np.zeros((N_JOINTS, 3))
+    for j, n in enumerate(SMPL_JOINTS):
+        if n in LIMITS_DEG:
+            r = np.deg2rad(np.array(LIMITS_DEG[n][1]))
+            lo[j], hi[j] = r[:, 0], r[:, 1]
+    return lo, hi
+
+
+LIMIT_LO, LIMIT_HI = _tables()
+
+
+def _perm(axis: np.ndarray) -> np.ndarray:
+    """(n,) twist axes -> (n, 3) component order (twist, swing1, swing2) (cyclic)."""
+    return (axis[:, None] + np.arange(3)[None]) % 3
+
+
+def swing_twist_params(theta: np.ndarray, axis: np.ndarray, jac: bool = False):
+    """Twist angle and swing components of local rotations, with Jacobians.
+
+    theta: (n, 3) axis-angle; axis: (n,) twist axis index (model x/y/z).
+    Returns ``(P (n, 3), dP (n, 3, 3) | None)`` with ``P = (tau, s1, s2)``:
+    ``R(theta) = swing(s1 e1 + s2 e2) @ twist(tau about e0)`` where
+    ``(e0, e1, e2)`` are the model axes in cyclic order from ``axis``
+    (right-handed). ``dP[i] = d P[i] / d theta[i]`` (3 x 3).
+
+    Derivation: q = (v, w) = (sin(phi/2) theta/phi, cos(phi/2)) (sign flipped so
+    w >= 0); with (p, a1, a2) = v in (e0, e1, e2): tau = 2 atan2(p, w);
+    n = |(p, w)|, m = |(a1, a2)|, sigma = 2 atan2(m, n) (swing angle),
+    f = sigma / (m n); swing quaternion vector = (u1 e1 + u2 e2)/n with
+    u1 = w a1 - p a2, u2 = w a2 + p a1, so s = f (u1, u2).
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    n_ = theta.shape[0]
+    phi2 = np.einsum("ni,ni->n", theta, theta)
+    phi = np.sqrt(phi2)
+    small = phi < 1e-4
+    ps = np.where(small, 1.0, phi)
+    k = np.where(small, 0.5 - phi2 / 48.0, np.sin(0.5 * ps) / ps)
+    w = np.cos(0.5 * phi)
+    sign = np.where(w < 0, -1.0, 1.0)
+    v = theta * (k * sign)[:, None]
+    w = w * sign
+    perm = _perm(axis)
+    vp = np.take_along_axis(v, perm, axis=1)
+    p, a1, a2 = vp[:, 0], vp[:, 1], vp[:, 2]
+    n2 = p * p + w * w
+    nn = np.sqrt(n2)
+    m2 = a1 * a1 + a2 * a2
+    m = np.sqrt(m2)
+    tau = 2.0 * np.arctan2(p, w)
+    sig = 2.0 * np.arctan2(m, nn)
+    msmall = m < 1e-6
+    mm = np.where(msmall, 1.0, m)
+    f = np.where(msmall, 2.0 / n2 - (2.0 / 3.0) * m2 / (n2 * n2), sig / (mm * nn))
+    u1 = w * a1 - p * a2
+    u2 = w * a2 + p * a1
+    P = np.stack([tau, f * u1, f * u2], -1)
+    if not jac:
+        return P, None
+    # d/d(p, a1, a2, w)
+    q2 = m2 + n2
+    sig_m = 2.0 * nn / q2
+    sig_n = -2.0 * m / q2
+    # g_m = (df/dm)/m, f_n = df/dn (Taylor for small m: -4/(3 n^4), -4/n^3)
+    g_m = np.where(msmall, -4.0 / (3.0 * n2 * n2), (sig_m / (mm * nn) - sig / (mm * mm * nn)) / mm)
+    f_n = np.where(msmall, -4.0 / (n2 * nn), sig_n / (mm * nn) - sig / (mm * n2))
+    df = np.stack([f_n * p / nn, g_m * a1, g_m * a2, f_n * w / nn], -1)  # (n, 4)
+    du1 = np.stack([-a2, w, -p, a1], -1)
+    du2 = np.stack([a1, p, w, a2], -1)
+    dtau = np.stack([2 * w / n2, np.zeros(n_), np.zeros(n_), -2 * p / n2], -1)
+    dP_dq = np.stack(
+        [dtau, df * u1[:, None] + f[:, None] * du1, df * u2[:, None] + f[:, None] * du2], 1
+    )
+    # dq/dtheta (permuted vector part, then w): v = k theta, w = cos(phi/2)
+    kp_over = np.where(small, -1.0 / 24.0 + phi2 / 960.0,
+                       (0.5 * ps * np.cos(0.5 * ps) - np.sin(0.5 * ps)) / (ps * ps * ps))  # fmt: skip
+    dv = (
+        k[:, None, None] * np.eye(3)
+        + kp_over[:, None, None] * theta[:, :, None] * theta[:, None, :]
+    )
+    dv *= sign[:, None, None]
+    dvp = np.take_along_axis(dv, perm[:, :, None], axis=1)  # rows permuted
+    dw = (-0.5 * k * sign)[:, None] * theta
+    dq = np.concatenate([dvp, dw[:, None, :]], 1)  # (n, 4, 3)
+    return P, dP_dq @ dq
+
+
+class PosePrior:
+    """Joint-limit + pull-to-rest prior as least-squares residuals.
+
+    ``L_pose(theta) = sum_j w_limit (r_twist_j^2 + r_swing_j^2) + w_rest |theta_j|^2``
+    over joints 1..23 (the root's global orientation is free).
+    """
+
+    def __init__(self, w_limit: float = 10.0, w_rest: float = 0.002, lo=None, hi=None) -> None:
+        self.w_limit = float(w_limit)
+        self.w_rest = float(w_rest)
+        self.joints = np.arange(1, N_JOINTS)
+        self.axis = TWIST_AXIS[self.joints]
+        lo = LIMIT_LO if lo is None else np.asarray(lo)
+        hi = LIMIT_HI if hi is None else np.asarray(hi)
+        perm = _perm(self.axis)
+        self.lo = np.take_along_axis(lo[self.joints], perm, 1)  # (n, 3) in (twist, s1, s2)
+        self.hi = np.take_along_axis(hi[self.joints], perm, 1)
+        self.n_res = 5 * self.joints.size
+        nj = self.joints.size
+        # Jacobian layout: rows 5 per joint (twist, swing, rest x/y/z), cols theta (72)
+        self._rows = (5 * np.arange(nj)[:, None, None] + np.arange(5)[None, :, None]).repeat(3, 2)
+        self._cols = (3 * self.joints[:, None, None] + np.arange(3)[None, None, :]).repeat(5, 1)
+
+    def residual_blocks(self, theta_sel, jac: bool = False):
+        """Residuals per limited joint: theta_sel (23, 3) (joints 1..23) ->
+        (r (23, 5) = twist, swing, rest x/y/z; J (23, 5, 3) = dr/dtheta_j | None)."""
+        th = np.asarray(theta_sel, dtype=np.float64)
+        P, dP = swing_twist_params(th, self.axis, jac)
+        sl, sr = np.sqrt(self.w_limit), np.sqrt(self.w_rest)
+        tau = P[:, 0]
+        r_tw = np.maximum(tau - self.hi[:, 0], 0.0) + np.minimum(tau - self.lo[:, 0], 0.0)
+        s = P[:, 1:]
+        A = np.where(s >= 0, self.hi[:, 1:], -self.lo[:, 1:])
+        A = np.maximum(A, np.deg2rad(1.0))
+        z = s / A
+        e = np.sqrt(np.einsum("ni,ni->n", z, z))
+        r_sw = np.maximum(e - 1.0, 0.0)
+        nj = th.shape[0]
+        r = np.empty((nj, 5))
+        r[:, 0] = sl * r_tw
+        r[:, 1] = sl * r_sw
+        r[:, 2:] = sr * th
+        if not jac:
+            return r, None
+        blk = np.zeros((nj, 5, 3))
+        blk[:, 0] = np.where((r_tw != 0.0)[:, None], sl * dP[:, 0], 0.0)
+        act_s = r_sw > 0
+        es = np.where(act_s, e, 1.0)
+        de_ds = z / A / es[:, None]  # (n, 2)
+        blk[:, 1] = np.where(act_s[:, None], sl * np.einsum("ni,nij->nj", de_ds, dP[:, 1:]), 0.0)
+        blk[:, 2:] = sr * np.eye(3)
+        return r, blk
+
+    def residuals(self, theta, jac: bool = False):
+        """theta (24, 3) -> (r (5*23,), J (5*23, 72) | None); ``L_pose = |r|^2``."""
+        th = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)[self.joints]
+        r, blk = self.residual_blocks(th, jac)
+        if not jac:
+            return r.ravel(), None
+        J = np.zeros((self.n_res, N_JOINTS * 3))
+        J[self._rows, self._cols] = blk
+        return r.ravel(), J
+
+    def value_grad(self, theta):
+        """(L_pose, dL/dtheta (24, 3))."""
+        r, J = self.residuals(theta, jac=True)
+        return float(r @ r), (2.0 * J.T @ r).reshape(N_JOINTS, 3)
+
+    def violation(self, theta) -> np.ndarray:
+        """(24,) limit violation per joint (0 = within limits), radians-ish."""
+        th = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
+        r, _ = PosePrior(w_limit=1.0, w_rest=0.0).residuals(th)
+        out = np.zeros(N_JOINTS)
+        rr = r.reshape(-1, 5)
+        out[self.joints] = np.sqrt(rr[:, 0] ** 2 + rr[:, 1] ** 2)
+        return out
+
+
+def sample_limited_poses(n: int, rng: np.random.Generator, frac: float = 0.7,
+                         twist: bool = True, joints=None) -> np.ndarray:  # fmt: skip
+    """Random local poses (n, 24, 3) within ``frac`` of the joint limits.
+
+    Per joint: twist uniform in frac*[lo, hi] (0 if ``twist`` is False), swing
+    components uniform in frac*[lo, hi] and kept inside the swing ellipse;
+    R = swing @ twist. The root is left at zero; ``joints`` (iterable of
+    indices) restricts which joints move.
+    """
+    from mocapd.fitting.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+
+    out = np.zeros((n, N_JOINTS, 3))
+    sel = range(1, N_JOINTS) if joints is None else joints
+    for j in sel:
+        ax = int(TWIST_AXIS[j])
+        lo, hi = LIMIT_LO[j] * frac, LIMIT_HI[j] * frac
+        e1, e2 = (ax + 1) % 3, (ax + 2) % 3
+        s = np.zeros((n, 3))
+        for i in range(n):
+            for _ in range(100):
+                a = rng.uniform(lo[e1], hi[e1])
+                b = rng.uniform(lo[e2], hi[e2])
+                A = hi[e1] if a >= 0 else -lo[e1]
+                B = hi[e2] if b >= 0 else -lo[e2]
+                if (a / max(A, 1e-9)) ** 2 + (b / max(B, 1e-9)) ** 2 <= 1.0:
+                    break
+            s[i, e1], s[i, e2] = a, b
+        t = np.zeros((n, 3))
+        if twist:
+            t[:, ax] = rng.uniform(lo[ax], hi[ax], n)
+        out[:, j] = rotmat_to_rotvec(rotvec_to_rotmat(s) @ rotvec_to_rotmat(t))
+    return out

@@ -1,0 +1,275 @@
+"""Per-frame refinement of KAMA's fit (Iqbal et al. 2021, section 3.3), analytic gradients.
+
+Minimises over pose theta (24, 3), shape beta (B,), scale s and translation t::
+
+    L = w_2d L2D + w_3d L3D + w_pose L_pose + w_shape L_shape (+ w_temporal L_temp)
+
+- ``L3D = sum_k c_k |s kp_k(theta, beta) + t - x_k|^2`` (metres);
+- ``L2D = sum_views sum_k c_vk |proj_v(s kp_k + t) - u_vk|^2`` (pixels; ``proj_v`` the
+  pinhole ``K [R | t]`` of view v, the observed points undistorted first);
+- ``L_pose``: the open joint-limit prior of :mod:`mocapd.fitting.prior`;
+- ``L_shape = |beta|^2``; ``L_temp = |theta - theta_prev|^2`` (streaming).
+
+All terms are sums of squared residuals; their Jacobians are analytic
+(:class:`~mocapd.fitting.kinematics.Kinematics` for the kinematic chain,
+``prior.swing_twist_params`` for the limits, the pinhole derivative for L2D),
+so the same code feeds two solvers: Adam (gradient ``2 J^T r``, as the paper)
+and Levenberg-Marquardt on the normal equations (``J^T J + lambda diag``),
+which needs far fewer iterations. No autograd at run time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mocapd.fitting.kinematics import Kinematics
+from mocapd.fitting.prior import PosePrior
+from mocapd.fitting.types import N_JOINTS
+
+__all__ = ["FitState", "View", "FrameData", "Refiner", "RefineInfo"]
+
+_NT = N_JOINTS * 3
+
+
+@dataclass
+class FitState:
+    """theta (24, 3) local axis-angle, betas (B,), scale, trans (3,)."""
+
+    theta: np.ndarray
+    betas: np.ndarray
+    scale: float
+    trans: np.ndarray
+
+    def copy(self) -> FitState:
+        return FitState(self.theta.copy(), self.betas.copy(), float(self.scale), self.trans.copy())
+
+
+@dataclass
+class View:
+    """One camera for L2D: K (3, 3); R (3, 3), t (3,) from the keypoints' frame to
+    the camera; uv (26, 2) observed pixels, already undistorted; conf (26,)."""
+
+    K: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    uv: np.ndarray
+    conf: np.ndarray
+
+
+@dataclass
+class FrameData:
+    """What one frame is fitted to: x (26, 3) keypoints, conf (26,), views (L2D),
+    theta_prev (24, 3) for the temporal term (None = no temporal term)."""
+
+    x: np.ndarray
+    conf: np.ndarray
+    views: list[View] = field(default_factory=list)
+    theta_prev: np.ndarray | None = None
+
+
+@dataclass
+class RefineInfo:
+    iters: int
+    cost_init: float
+    cost: float
+    accepted: int
+
+
+class Refiner:
+    """Analytic-gradient refinement for one body model; see the module docstring."""
+
+    def __init__(self, body, kin: Kinematics | None = None, prior: PosePrior | None = None,
+                 w_2d: float = 1.0, w_3d: float = 500.0, w_pose: float = 5.0,
+                 w_shape: float = 4.78, w_temporal: float = 0.0, fit_shape: bool = True) -> None:  # fmt: skip
+        self.kin = kin or Kinematics(body)
+        self.prior = prior or PosePrior()
+        self.w_2d, self.w_3d, self.w_pose = float(w_2d), float(w_3d), float(w_pose)
+        self.w_shape, self.w_temporal = float(w_shape), float(w_temporal)
+        self.fit_shape = bool(fit_shape)
+        self.nb = self.kin.n_betas
+        nb = self.nb if self.fit_shape else 0
+        self.n_params = _NT + nb + 4
+        self._sl_beta = slice(_NT, _NT + nb)
+        self._i_s = _NT + nb
+        self._sl_t = slice(_NT + nb + 1, _NT + nb + 4)
+        # prior blocks: (joint, 3x3) positions in H
+        pj = self.prior.joints
+        self._prior_rows = (3 * pj[:, None, None] + np.arange(3)[None, :, None]).repeat(3, 2)
+        self._prior_cols = self._prior_rows.transpose(0, 2, 1)
+        self._shape_cache: tuple[bytes, object] | None = None
+
+    # ------------------------------------------------------------- packing
+    def pack(self, s: FitState) -> np.ndarray:
+        x = np.empty(self.n_params)
+        x[:_NT] = np.asarray(s.theta, np.float64).ravel()
+        if self.fit_shape:
+            x[self._sl_beta] = s.betas
+        x[self._i_s] = s.scale
+        x[self._sl_t] = s.trans
+        return x
+
+    def unpack(self, x: np.ndarray, betas_fixed: np.ndarray | None = None) -> FitState:
+        b = x[self._sl_beta].copy() if self.fit_shape else (
+            np.zeros(self.nb) if betas_fixed is None else np.asarray(betas_fixed, np.float64).copy()
+        )  # fmt: skip
+        return FitState(
+            x[:_NT].reshape(N_JOINTS, 3).copy(), b, float(x[self._i_s]), x[self._sl_t].copy()
+        )
+
+    def _shape(self, betas):
+        key = np.asarray(betas, np.float64).tobytes()
+        if self._shape_cache is None or self._shape_cache[0] != key:
+            self._shape_cache = (key, self.kin.shape(betas))
+        return self._shape_cache[1]
+
+    # ---------------------------------------------------------- evaluation
+    def evaluate(self, x: np.ndarray, fd: FrameData, betas_fixed=None, jac: bool = True):
+        """-> (cost, H (P, P), g (P,)) with cost = L, g = J^T r (= dL/dx / 2), H = J^T J.
+
+        With ``jac=False`` H and g are None."""
+        th = x[:_NT].reshape(N_JOINTS, 3)
+        betas = x[self._sl_beta] if self.fit_shape else (
+            np.zeros(self.nb) if betas_fixed is None else betas_fixed
+        )  # fmt: skip
+        s, t = x[self._i_s], x[self._sl_t]
+        sh = self._shape(betas)
+        st = self.kin.forward(th, sh, jac=jac, jac_beta=jac and self.fit_shape)
+        P = s * st.kp + t  # (26, 3) posed keypoints
+        rs, Js = [], []
+        sel = np.nonzero(fd.conf > 0)[0]
+        if jac:
+            n = sel.size
+            # dP/dx for the selected keypoints: (n, 3, P)
+            D = np.zeros((n, 3, self.n_params))
+            D[:, :, :_NT] = s * st.J_theta[sel]
+            if self.fit_shape:
+                D[:, :, self._sl_beta] = s * st.J_beta[sel]
+            D[:, :, self._i_s] = st.kp[sel]
+            D[:, :, self._sl_t] = np.eye(3)
+        if self.w_3d > 0 and sel.size:
+            wq = np.sqrt(self.w_3d * fd.conf[sel])
+            rs.append(((P[sel] - fd.x[sel]) * wq[:, None]).ravel())
+            if jac:
+                Js.append((D * wq[:, None, None]).reshape(-1, self.n_params))
+        if self.w_2d > 0:
+            for v in fd.views:
+                vs = np.nonzero(v.conf[sel] > 0)[0]
+                if not vs.size:
+                    continue
+                Xc = P[sel[vs]] @ v.R.T + v.t
+                h = Xc @ v.K.T
+                front = h[:, 2] > 1e-6
+                hz = np.where(front, h[:, 2], 1.0)
+                u = h[:, :2] / hz[:, None]
+                wq = np.sqrt(self.w_2d * v.conf[sel[vs]]) * front
+                rs.append(((u - v.uv[sel[vs]]) * wq[:, None]).ravel())
+                if jac:
+                    # du/dXc = (K[:2] - u K[2]) / h_z ; du/dP = du/dXc R
+                    dudX = (v.K[None, :2, :] - u[:, :, None] * v.K[None, 2:3, :]) / hz[
+                        :, None, None
+                    ]
+                    dudP = dudX @ v.R
+                    Js.append(
+                        (np.einsum("nij,njp->nip", dudP, D[vs]) * wq[:, None, None]).reshape(
+                            -1, self.n_params
+                        )
+                    )
+        r_d = np.concatenate(rs) if rs else np.zeros(0)
+        cost = float(r_d @ r_d)
+        # priors (block-diagonal / diagonal: added to H directly)
+        rp, blk = self._prior_blocks(th, jac)
+        cost += float(rp.ravel() @ rp.ravel())
+        if self.fit_shape and self.w_shape > 0:
+            cost += self.w_shape * float(betas @ betas)
+        if fd.theta_prev is not None and self.w_temporal > 0:
+            dth = x[:_NT] - np.asarray(fd.theta_prev, np.float64).ravel()
+            cost += self.w_temporal * float(dth @ dth)
+        if not jac:
+            return cost, None, None
+        Jd = np.concatenate(Js) if Js else np.zeros((0, self.n_params))
+        H = Jd.T @ Jd
+        g = Jd.T @ r_d
+        Hp = np.einsum("nri,nrj->nij", blk, blk)
+        gp = np.einsum("nri,nr->ni", blk, rp)
+        H[self._prior_rows, self._prior_cols] += Hp
+        g[:_NT].reshape(N_JOINTS, 3)[self.prior.joints] += gp
+        if self.fit_shape and self.w_shape > 0:
+            ib = np.arange(_NT, _NT + self.nb)
+            H[ib, ib] += self.w_shape
+            g[self._sl_beta] += self.w_shape * betas
+        if fd.theta_prev is not None and self.w_temporal > 0:
+            it = np.arange(_NT)
+            H[it, it] += self.w_temporal
+            g[:_NT] += self.w_temporal * dth
+        return cost, H, g
+
+    def _prior_blocks(self, th, jac):
+        """Pose prior as (r (n, 5), J blocks (n, 5, 3)), scaled by sqrt(w_pose)."""
+        if self.w_pose <= 0:
+            n = self.prior.joints.size
+            return np.zeros((n, 5)), np.zeros((n, 5, 3))
+        r, J = self.prior.residual_blocks(th[self.prior.joints], jac)
+        w = np.sqrt(self.w_pose)
+        return r * w, (J * w if J is not None else None)
+
+    def loss_grad(self, state: FitState, fd: FrameData) -> tuple[float, np.ndarray]:
+        """(L, dL/dx) at ``state`` (x = pack(state)); for tests and Adam."""
+        x = self.pack(state)
+        cost, _, g = self.evaluate(x, fd, betas_fixed=state.betas)
+        return cost, 2.0 * g
+
+    # -------------------------------------------------------------- solvers
+    def solve_lm(self, init: FitState, fd: FrameData, iters: int = 5, lam: float = 1e-3):
+        """Levenberg-Marquardt from ``init``; returns (FitState, RefineInfo)."""
+        x = self.pack(init)
+        bf = init.betas
+        cost, H, g = self.evaluate(x, fd, bf)
+        c0, acc = cost, 0
+        dI = np.arange(self.n_params)
+        for _ in range(iters):
+            A = H.copy()
+            A[dI, dI] += lam * np.diag(H) + 1e-9
+            try:
+                dx = np.linalg.solve(A, -g)
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            xn = x + dx
+            xn[self._i_s] = max(xn[self._i_s], 1e-3)
+            cn, Hn, gn = self.evaluate(xn, fd, bf)
+            if cn < cost:
+                x, cost, H, g = xn, cn, Hn, gn
+                lam = max(lam / 3.0, 1e-7)
+                acc += 1
+            else:
+                lam = min(lam * 8.0, 1e8)
+        return self.unpack(x, bf), RefineInfo(iters, c0, cost, acc)
+
+    def solve_adam(self, init: FitState, fd: FrameData, iters: int = 100, lr: float = 0.02,
+                   betas1: float = 0.9, betas2: float = 0.999):  # fmt: skip
+        """Adam from ``init`` on the same loss (per-group step sizes: pose/shape ``lr``,
+        scale ``lr/10``, translation ``lr/4`` metres); returns (FitState, RefineInfo)."""
+        x = self.pack(init)
+        bf = init.betas
+        lrv = np.full(self.n_params, lr)
+        lrv[self._i_s] = lr * 0.1
+        lrv[self._sl_t] = lr * 0.25
+        m = np.zeros(self.n_params)
+        v = np.zeros(self.n_params)
+        c0 = None
+        cost = 0.0
+        for i in range(1, iters + 1):
+            cost, _, g = self.evaluate(x, fd, bf)
+            if c0 is None:
+                c0 = cost
+            g = 2.0 * g
+            m = betas1 * m + (1 - betas1) * g
+            v = betas2 * v + (1 - betas2) * g * g
+            mh = m / (1 - betas1**i)
+            vh = v / (1 - betas2**i)
+            x = x - lrv * mh / (np.sqrt(vh) + 1e-8)
+            x[self._i_s] = max(x[self._i_s], 1e-3)
+        cost = self.evaluate(x, fd, bf, jac=False)[0]
+        return self.unpack(x, bf), RefineInfo(iters, c0 if c0 is not None else cost, cost, iters)

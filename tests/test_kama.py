@@ -1,0 +1,180 @@
+"""KAMA articulation (fitting.kama): Kabsch, Procrustes, swing (twist removal), round trips, missing keypoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocapd.fitting.kama import Kama, kabsch, kama, procrustes_scale_trans, swing_between
+from mocapd.fitting.prior import sample_limited_poses
+from mocapd.fitting.rotations import rotvec_to_rotmat, swing_twist
+from mocapd.fitting.toy_body import make_toy_body
+from mocapd.fitting.types import HALPE_INDEX as H
+from mocapd.fitting.types import SMPL_JOINTS
+
+J = {n: i for i, n in enumerate(SMPL_JOINTS)}
+# joints KAMA determines from the keypoints (and whose rotations come back on twist-free poses)
+SEEN = [J[n] for n in ("l_hip", "r_hip", "l_knee", "r_knee", "l_shoulder", "r_shoulder",
+                       "l_elbow", "r_elbow", "l_ankle", "r_ankle")]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return make_toy_body()
+
+
+@pytest.fixture(scope="module")
+def K(toy):
+    return Kama(toy)
+
+
+def _pose(rng, twist=False):
+    th = sample_limited_poses(1, rng, frac=0.6, twist=twist, joints=SEEN)[0]
+    th[0] = rng.normal(size=3)
+    return th
+
+
+def test_kabsch_recovers_rotation_and_ignores_zero_weight():
+    rng = np.random.default_rng(0)
+    R = rotvec_to_rotmat(rng.normal(size=3))
+    a = rng.normal(size=(6, 3))
+    b = a @ R.T + [1.0, 2.0, 3.0]
+    b[5] += 10.0  # an outlier with zero weight
+    w = np.array([1, 0.5, 2, 1, 1, 0.0])
+    Rk, rank = kabsch(a, b, w)
+    np.testing.assert_allclose(Rk, R, atol=1e-12)
+    assert rank == 3
+    assert np.linalg.det(Rk) == pytest.approx(1.0)
+    # reflection-free even when the points are mirrored
+    Rm, _ = kabsch(a, a * [-1, 1, 1], np.ones(6))
+    assert np.linalg.det(Rm) == pytest.approx(1.0)
+    # degenerate: collinear points -> rank 1; nothing weighted -> identity, rank 0
+    line = np.outer(np.arange(4.0), [1, 2, 3])
+    assert kabsch(line, line @ R.T, np.ones(4))[1] == 1
+    R0, r0 = kabsch(a, b, np.zeros(6))
+    np.testing.assert_array_equal(R0, np.eye(3))
+    assert r0 == 0
+
+
+def test_procrustes_scale_translation():
+    rng = np.random.default_rng(1)
+    m = rng.normal(size=(26, 3))
+    o = 1.3 * m + [0.5, -1.0, 4.0]
+    w = rng.uniform(0.2, 1.0, 26)
+    s, t = procrustes_scale_trans(m, o, w)
+    assert s == pytest.approx(1.3, abs=1e-12)
+    np.testing.assert_allclose(t, [0.5, -1.0, 4.0], atol=1e-12)
+    # weighted least squares: optimum of the weighted objective (gradient zero)
+    o2 = o + rng.normal(scale=0.05, size=o.shape)
+    s2, t2 = procrustes_scale_trans(m, o2, w)
+    res = s2 * m + t2 - o2
+    assert abs(np.sum(w[:, None] * res * m)) < 1e-10
+    np.testing.assert_allclose((w[:, None] * res).sum(0), 0, atol=1e-10)
+    # one point: unit scale, centroids aligned; none: identity
+    w1 = np.zeros(26)
+    w1[3] = 1
+    s1, t1 = procrustes_scale_trans(m, o, w1)
+    assert s1 == 1.0
+    np.testing.assert_allclose(m[3] + t1, o[3])
+    assert procrustes_scale_trans(m, o, np.zeros(26))[0] == 1.0
+
+
+def test_swing_between_is_the_twist_free_part():
+    rng = np.random.default_rng(2)
+    axis = rng.normal(size=(50, 3))
+    R = rotvec_to_rotmat(rng.normal(size=(50, 3)))
+    target = np.einsum("nab,nb->na", R, axis)
+    Rs, aa = swing_between(axis, target)
+    ref_swing, _ = swing_twist(R, axis)
+    np.testing.assert_allclose(Rs, ref_swing, atol=1e-9)
+    np.testing.assert_allclose(rotvec_to_rotmat(aa), Rs, atol=1e-9)
+    # invariants: maps axis onto target; its own twist about the axis is zero
+    au = axis / np.linalg.norm(axis, axis=1, keepdims=True)
+    np.testing.assert_allclose(
+        np.einsum("nab,nb->na", Rs, au),
+        target / np.linalg.norm(target, axis=1, keepdims=True),
+        atol=1e-12,
+    )
+    _, tw = swing_twist(Rs, axis)
+    np.testing.assert_allclose(tw, 0.0, atol=1e-9)
+    # R = swing @ twist reconstructs R
+    sw, ang = swing_twist(R, axis)
+    np.testing.assert_allclose(sw @ rotvec_to_rotmat(au * ang[:, None]), R, atol=1e-9)
+    # antiparallel and zero inputs stay finite rotations
+    Ra, _ = swing_between(
+        np.array([[0, 1.0, 0], [0, 0, 0.0]]), np.array([[0, -2.0, 0], [1, 0, 0.0]])
+    )
+    np.testing.assert_allclose(Ra[0] @ [0, 1, 0], [0, -1, 0], atol=1e-12)
+    np.testing.assert_allclose(Ra[1], np.eye(3), atol=1e-12)
+
+
+def test_rest_pose_comes_back(toy):
+    kp = toy.keypoints(np.zeros(72), trans=[0.2, 0.0, 2.0], scale=0.9)[0]
+    pose, s, t = kama(toy, kp, np.ones(26))
+    np.testing.assert_allclose(pose, 0.0, atol=1e-9)
+    assert s == pytest.approx(0.9)
+    np.testing.assert_allclose(t, [0.2, 0.0, 2.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_round_trip_twist_free_poses(toy, K, seed):
+    rng = np.random.default_rng(seed)
+    th = _pose(rng)
+    trans, scale = rng.normal(size=3) + [0, 0, 3], rng.uniform(0.8, 1.2)
+    kp = toy.keypoints(th, None, trans, scale)[0]
+    r = K(kp, np.ones(26))
+    assert r.scale == pytest.approx(scale, rel=0.02)
+    err = np.linalg.norm(r.kp_model - kp, axis=1)
+    assert err.mean() < 0.012 and err.max() < 0.04
+    # the root and the limb joints come back (twist-free within limits)
+    G_true = rotvec_to_rotmat(th)
+    G_fit = rotvec_to_rotmat(r.pose_aa)
+    for j in [0] + SEEN:
+        d = np.rad2deg(np.arccos(np.clip((np.trace(G_true[j].T @ G_fit[j]) - 1) / 2, -1, 1)))
+        assert d < 12.0, (SMPL_JOINTS[j], d)
+    jt = toy.joints(th, None, trans, scale)[0]
+    jf = toy.joints(r.pose_aa, None, r.trans, r.scale)[0]
+    assert np.linalg.norm(jt - jf, axis=1).mean() < 0.02
+
+
+def test_hinge_twist_recovers_hip_twist(toy):
+    """A bent knee fixes the hip's twist (the plane of the leg); dropping it instead puts the
+    knee's bend out of its hinge plane."""
+    th = np.zeros((24, 3))
+    th[J["l_hip"]] = [0.0, 0.5, 0.0]  # hip twist (about y)
+    th[J["l_knee"]] = [1.0, 0.0, 0.0]  # knee flexion (about x)
+    kp = toy.keypoints(th)[0]
+    with_h = Kama(toy)(kp, np.ones(26))
+    without = Kama(toy, hinge_twist=False)(kp, np.ones(26))
+    assert abs(with_h.pose_aa[J["l_hip"], 1] - 0.5) < 0.05
+    assert abs(with_h.pose_aa[J["l_knee"], 2]) < 0.05
+    assert abs(without.pose_aa[J["l_hip"], 1]) < 0.05  # twist dropped, as in the paper
+    assert abs(without.pose_aa[J["l_knee"], 2]) > 0.2  # ... and the knee pays for it
+
+
+def test_missing_and_nan_keypoints_are_ignored(toy, K):
+    rng = np.random.default_rng(7)
+    th = _pose(rng)
+    kp = toy.keypoints(th, None, [0, 0, 3.0])[0]
+    conf = np.ones(26)
+    kp_bad = kp.copy()
+    for name in ("l_wrist", "l_elbow", "nose", "r_heel"):
+        conf[H[name]] = 0.0
+        kp_bad[H[name]] = 1e6  # garbage at zero confidence must not matter
+    kp_bad[H["r_ear"]] = np.nan  # NaN with full confidence: treated as missing
+    r = K(kp_bad, conf)
+    assert np.isfinite(r.pose_aa).all() and np.isfinite(r.trans).all() and np.isfinite(r.scale)
+    assert not r.determined[J["l_shoulder"]] and not r.determined[J["l_elbow"]]
+    np.testing.assert_array_equal(r.pose_aa[J["l_elbow"]], 0.0)
+    ok = conf > 0
+    ok[H["r_ear"]] = False
+    assert np.linalg.norm(r.kp_model[ok] - kp[ok], axis=1).mean() < 0.015
+    # a missing pelvis/hip set falls back to the rest orientation, still finite
+    c2 = np.ones(26)
+    c2[[H["hip"], H["l_hip"], H["r_hip"], H["neck"]]] = 0
+    r2 = K(kp, c2)
+    assert np.isfinite(r2.pose_aa).all() and not r2.determined[0]
+    # nothing at all: rest pose, unit scale, finite
+    r3 = K(np.full((26, 3), np.nan), np.zeros(26))
+    np.testing.assert_array_equal(r3.pose_aa, 0.0)
+    assert r3.scale == 1.0 and np.isfinite(r3.trans).all()
