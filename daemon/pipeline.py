@@ -434,6 +434,7 @@ class _CameraWorker:
             if p._abort.is_set():
                 continue
             f, trace = item
+            p._skew_gate(self.name, f.timestamp_ns)
             trace.pick_ns = time.monotonic_ns()
             t0 = time.perf_counter()
             try:
@@ -453,6 +454,7 @@ class _CameraWorker:
                 p._fusion_box.put(self.name, _View(f, kp, trace))
             except Closed:
                 break
+        p._skew_done(self.name)
         try:  # tells fusion this camera has no more views (after its last one was taken)
             p._fusion_box.put(self.name, _EOS)
         except Closed:
@@ -521,6 +523,9 @@ class Pipeline:
         self.workers = {c.name: _CameraWorker(self, c, self.calibration.get(c.name)) for c in cfg.cameras}
         self._perc_alive = set(self.workers)
         self._fusion_box: KeyedMailbox = KeyedMailbox("fusion", lossless=lossless)
+        self._skew_cv = threading.Condition()
+        self._skew_latest: dict[str, int] = {}
+        self._skew_finished: set[str] = set()
         self._fit_box: Mailbox = Mailbox("fit", lossless=lossless)
         self._threads: list[threading.Thread] = []
         self.fitter = None
@@ -573,7 +578,13 @@ class Pipeline:
         self._body = getattr(self.fitter, "body", None)
         self._grouper = None
         if len(self.workers) > 1 and self.comp.make_grouper is not None:
-            self._grouper = self.comp.make_grouper(list(self.workers), c.rig.sync_tolerance_ms, c.rig.max_set_wait_ms)
+            args = (list(self.workers), c.rig.sync_tolerance_ms, c.rig.max_set_wait_ms)
+            try:  # lossless: nothing may fall out of the grouper (the skew gate bounds it)
+                self._grouper = self.comp.make_grouper(*args, max_pending=100_000) if self.lossless else None
+            except TypeError:
+                self._grouper = None
+            if self._grouper is None:
+                self._grouper = self.comp.make_grouper(*args)
         self._sinks = list(self.comp.build_sinks([o for o in c.outputs if o.enabled],
                                                  Path(c.source).resolve().parent if c.source else Path.cwd()))
         self._fanout = self.comp.make_fanout(self._sinks)
@@ -625,6 +636,28 @@ class Pipeline:
         with self._lock:
             return self._last_frame_mono > 0 and time.monotonic() - self._last_frame_mono < within_s
 
+    # lossless multi-view: a camera may not run further ahead of the others
+    # than this (its frames would pile up waiting for their set)
+    SKEW_LIMIT_NS = 500_000_000
+
+    def _skew_gate(self, name: str, ts: int) -> None:
+        if not self.lossless or len(self.workers) < 2:
+            return
+        with self._skew_cv:
+            self._skew_latest[name] = ts
+            self._skew_cv.notify_all()
+            while not self._abort.is_set():
+                others = [self._skew_latest.get(n, -1) for n in self.workers
+                          if n != name and n not in self._skew_finished]
+                if not others or ts <= min(others) + self.SKEW_LIMIT_NS:
+                    return
+                self._skew_cv.wait(_POLL_S)
+
+    def _skew_done(self, name: str) -> None:
+        with self._skew_cv:
+            self._skew_finished.add(name)
+            self._skew_cv.notify_all()
+
     def _perception_done(self, name: str) -> None:
         with self._lock:
             self._perc_alive.discard(name)
@@ -660,7 +693,10 @@ class Pipeline:
                         pending[(cam, v.frame.seq)] = v
                         latest[cam] = v.frame.timestamp_ns
                         self._live_ts = v.trace.live_clock
-                        self._grouper.push(v.frame)
+                        if self.data_time or not v.trace.live_clock:
+                            self._grouper.push(v.frame, now_ns=v.frame.timestamp_ns)
+                        else:
+                            self._grouper.push(v.frame)
                     sets = self._poll_sets(pending, latest, finished, final=False)
                 for s in sets:
                     seq += 1

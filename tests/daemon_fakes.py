@@ -223,7 +223,7 @@ class FakeGrouper:
         self.wait = int(max_wait_ms * 1e6)
         self.open: list[dict] = []  # [{ts, frames}]
 
-    def push(self, frame):
+    def push(self, frame, now_ns=None):
         for s in self.open:
             if abs(frame.timestamp_ns - s["ts"]) <= self.tol and frame.camera not in s["frames"]:
                 s["frames"][frame.camera] = frame
