@@ -2,10 +2,9 @@
 
 import logging
 import struct
+import sys
 import threading
 import time
-
-import sys
 from pathlib import Path
 
 import can
