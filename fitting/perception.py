@@ -1,0 +1,221 @@
+"""Per-frame perception: a camera frame in, 26 Halpe keypoints (2D pixels of
+the original image, relative depth, world landmarks, confidences, person mask,
+timings) out.
+
+:class:`PersonKeypointDetector` keeps MediaPipe-style tracking state:
+
+* start / after a loss: a person detector (the BlazePose detector, or OpenCV
+  HOG) proposes regions; the one nearest the last followed person (or, at
+  start, the largest confident one) is taken;
+* while tracking, the next region comes from the current landmarks: centre,
+  rotation from the hip→shoulder axis (BlazePose: its auxiliary body-centre →
+  body-circle landmarks, MediaPipe's own rule), a box built from the body's own
+  geometry (torso length and reach) with a floor on its size — never the
+  bounding box of only the confident keypoints, which collapses;
+* the region is warped into the model input with one affine crop, and
+  keypoints (and the mask) are mapped back with its inverse;
+* the model's presence score decides loss (``min_presence``); a region that
+  would jump far from the followed person is not taken (the demo has a
+  bystander in two views).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mocapd.daemon.errors import ModelError
+from mocapd.drivers.frame import Frame
+from mocapd.fitting.decode import decode
+from mocapd.fitting.detector import BlazePoseDetector, Detection, HogDetector
+from mocapd.fitting.onnx_runtime import OnnxModel, load_spec, to_halpe
+from mocapd.fitting.roi import Roi, roi_from_body, roi_from_points
+from mocapd.fitting.types import HALPE_INDEX, Keypoints2p5D
+
+log = logging.getLogger(__name__)
+
+HIP, L_HIP, R_HIP = HALPE_INDEX["hip"], HALPE_INDEX["l_hip"], HALPE_INDEX["r_hip"]
+
+
+class PersonKeypointDetector:
+    """Frame → :class:`Keypoints2p5D` for one followed person (``None`` = nobody).
+
+    ``cfg``: :class:`mocapd.daemon.config.ModelConfig` (path, providers, threads,
+    warm-up, detector, min_presence, min_keypoint_conf).  ``with_mask``: warp the
+    person mask back to full image size into ``Keypoints2p5D.mask``.
+    """
+
+    def __init__(self, cfg, with_mask: bool = True, min_roi_frac: float = 0.08, body_floor: float = 0.7):
+        self.cfg = cfg
+        self.spec = load_spec(cfg.path)
+        self.model = OnnxModel(
+            self.spec, cfg.providers, cfg.intra_op_threads, cfg.inter_op_threads, cfg.warmup_runs
+        )
+        self.with_mask = with_mask
+        self.min_roi_frac = min_roi_frac
+        self.body_floor = body_floor
+        self.roi_cfg = self.spec.extra.get("roi", {})
+        det_cfg = dict(self.spec.extra.get("detector", {}))
+        self.detector = None
+        if cfg.detector == "blazepose":
+            f = det_cfg.get("file")
+            if f and (self.spec.path.parent / f).is_file():
+                self.detector = BlazePoseDetector(
+                    self.spec.path.parent / f, det_cfg, max(1, cfg.intra_op_threads), cfg.providers
+                )
+            else:
+                log.warning("model %s ships no BlazePose detector; using OpenCV HOG", self.spec.name)
+                self.detector = HogDetector()
+        elif cfg.detector == "hog":
+            self.detector = HogDetector()
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        self.roi: Roi | None = None
+        self.last_center: np.ndarray | None = None
+        self.last_size: float | None = None
+        self.frames = 0
+        self.detections = 0
+        self.losses = 0
+
+    # ------------------------------------------------------------------ steps
+    def _pick(self, dets: list[Detection], img_wh) -> Detection | None:
+        if not dets:
+            return None
+        if self.last_center is None:
+            # start: the most confident, larger person (a bystander in the back is smaller)
+            return max(dets, key=lambda d: d.score * d.roi.size)
+        ref = self.last_size or max(img_wh)
+        return min(dets, key=lambda d: np.hypot(*(d.roi.center - self.last_center)) / ref - 0.5 * d.score)
+
+    def _infer(self, image: np.ndarray, roi: Roi) -> tuple[dict, dict]:
+        S = self.spec.width
+        t0 = time.perf_counter()
+        crop = roi.crop(image, S)
+        x = self.model.preprocess(crop)
+        t1 = time.perf_counter()
+        out = self.model.run(x)
+        t2 = time.perf_counter()
+        res = decode(out, self.spec)
+        t3 = time.perf_counter()
+        return res, {"crop": (t1 - t0) * 1e3, "inference": (t2 - t1) * 1e3, "decode": (t3 - t2) * 1e3}
+
+    def _next_roi(self, uv_all_img: np.ndarray | None, uv26: np.ndarray, conf26: np.ndarray, img_wh) -> Roi | None:
+        """Region for the next frame from this frame's keypoints (body geometry + size floor)."""
+        cands = []
+        if uv_all_img is not None and "center" in self.roi_cfg:
+            c = uv_all_img[int(self.roi_cfg["center"])]
+            p = uv_all_img[int(self.roi_cfg["scale_point"])]
+            cands.append(roi_from_points(c, p, float(self.roi_cfg.get("enlarge", 1.25))))
+        g = roi_from_body(uv26, conf26, min_conf=0.3)
+        if g is not None:
+            cands.append(g)
+        if not cands:
+            return None
+        # MediaPipe's rule (auxiliary landmarks) first; the body-geometry box floors it
+        r = cands[0]
+        size = r.size
+        if len(cands) > 1:
+            size = max(size, self.body_floor * cands[-1].size)
+        # floor: a fraction of the image, and no faster than a 15 % shrink per frame
+        floor = self.min_roi_frac * max(img_wh)
+        if self.roi is not None:
+            floor = max(floor, 0.85 * self.roi.size)
+        size = min(max(size, floor), 2.5 * max(img_wh))
+        return Roi(r.cx, r.cy, size, r.rotation)
+
+    def process(self, frame: Frame) -> Keypoints2p5D | None:
+        img = frame.image_bgr
+        wh = frame.size_wh
+        self.frames += 1
+        timings = {"crop": 0.0, "inference": 0.0, "decode": 0.0, "detect": 0.0, "mask": 0.0}
+        res = None
+        roi = self.roi
+        for attempt in range(2):
+            if roi is None:
+                if self.detector is None:
+                    roi = Roi((wh[0] - 1) / 2, (wh[1] - 1) / 2, float(max(wh)), 0.0)  # whole image
+                else:
+                    t = time.perf_counter()
+                    det = self._pick(self.detector.detect(img), wh)
+                    timings["detect"] += (time.perf_counter() - t) * 1e3
+                    self.detections += 1
+                    if det is None:
+                        break
+                    roi = det.roi
+            r, tm = self._infer(img, roi)
+            for k, v in tm.items():
+                timings[k] += v
+            if r.get("presence", 1.0) >= self.cfg.min_presence:
+                res = r
+                break
+            # lost: forget the region, detect again on this frame (once)
+            if self.roi is not None:
+                self.losses += 1
+            self.roi = None
+            roi = None
+            if attempt == 0 and self.detector is None:
+                break
+        if res is None:
+            self.roi = None
+            return None
+
+        S = self.spec.width
+        t = time.perf_counter()
+        uv_img = roi.points_to_image(res["uv"], S)
+        uv_all = roi.points_to_image(res["all_uv"], S) if "all_uv" in res else None
+        # BlazePose z is in crop pixels (x scale) → image pixels; a heatmap model's depth has its own unit
+        z_img = res["z"] * (roi.size / S) if res.get("z_crop_px") else res["z"]
+        vals = np.concatenate([uv_img, z_img[:, None]], axis=1)
+        if "world" in res:
+            w = res["world"]
+            w_cam = np.concatenate([roi.vectors_to_image(w[:, :2]), w[:, 2:3]], axis=1)
+            vals = np.concatenate([vals, w_cam], axis=1)
+        h26, c26_raw = to_halpe(vals, res["conf"], self.spec)
+        c26 = np.where(c26_raw >= self.cfg.min_keypoint_conf, c26_raw, 0.0)
+        uv26 = h26[:, :2]
+        rel = h26[:, 2] - h26[HIP, 2]
+        world = None
+        if "world" in res:
+            world = h26[:, 3:6] - h26[HIP, 3:6]
+        # the followed person: keep the region unless it jumped far from it
+        new_roi = self._next_roi(uv_all, uv26, c26_raw, wh)
+        if new_roi is not None and self.roi is not None:
+            jump = np.hypot(*(new_roi.center - self.roi.center)) / max(self.roi.size, 1.0)
+            if jump > 0.5:
+                log.debug("region jumped by %.2f of its size; re-detecting next frame", jump)
+                new_roi = None
+        self.roi = new_roi
+        if new_roi is not None:
+            self.last_center = new_roi.center
+            self.last_size = new_roi.size
+        mask = None
+        if self.with_mask and "mask" in res:
+            tm0 = time.perf_counter()
+            m = res["mask"]
+            A = roi.crop_to_image(m.shape[0]) if m.shape[0] != S else roi.crop_to_image(S)
+            mask = cv2.warpAffine(m, A, wh, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            timings["mask"] = (time.perf_counter() - tm0) * 1e3
+        timings["map_back"] = (time.perf_counter() - t) * 1e3 - timings["mask"]
+        return Keypoints2p5D(
+            camera=frame.camera, timestamp_ns=frame.timestamp_ns, uv_px=uv26, rel_depth=rel, conf=c26,
+            world_m=world, mask=mask, presence=float(res.get("presence", 1.0)), seq=frame.seq, timings_ms=timings,
+        )
+
+    @property
+    def region(self) -> Roi | None:
+        return self.roi
+
+
+def default_model_path() -> Path:
+    from mocapd.fitting.onnx_runtime import MODELS_DIR
+
+    p = MODELS_DIR / "blazepose_full.toml"
+    if not p.is_file():
+        raise ModelError(f"the shipped model spec {p} is missing")
+    return p
