@@ -217,7 +217,7 @@ def skeleton_payload(pose: BodyPose, prefix: str = "") -> dict:
 
     from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS
 
-    R_local = Rotation.from_rotvec(np.asarray(pose.pose_aa)).as_matrix()
+    R_local = Rotation.from_rotvec(np.array(pose.pose_aa, dtype=np.float64)).as_matrix()
     R_glob = np.empty_like(R_local)
     ts = _time(pose.timestamp_ns)
     out = []
@@ -557,8 +557,12 @@ class _Scanner:
                 yield from handle(recs)
                 pos += 9 + length
                 if op == _OP_FOOTER:
-                    rep.read_bytes = rep.size_bytes  # the closing magic follows
-                    rep.complete = True
+                    if f.read(8) == MAGIC:
+                        rep.read_bytes = pos + 8
+                        rep.complete = True
+                    else:
+                        rep.read_bytes = pos
+                        rep.error = "the closing magic is missing"
                     return
 
 

@@ -1,0 +1,146 @@
+"""``mocapd record``: the configured cameras to an MCAP file, no fitting.
+
+One reader thread per camera writes every fresh frame to the recorder (the
+recorder is lossless; a camera that drops out reconnects on its own and the
+recording goes on). The rig calibration (``rig.calibration``) is written
+first when there is one. Ctrl-C or SIGTERM stops intake and closes the file
+cleanly (a second Ctrl-C exits at once; the file still reads up to its last
+chunk). ``--duration`` / ``--frames`` stop on their own.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import sys
+import threading
+import time
+from datetime import datetime
+from pathlib import Path
+
+from mocapd.daemon.errors import ConfigError
+
+log = logging.getLogger("mocapd.record")
+
+
+def add_arguments(p) -> None:
+    p.add_argument("-c", "--config", help="config TOML (default: the shipped default)")
+    p.add_argument("-o", "--out", help="output .mcap (default: <recording.dir>/<date-time>.mcap)")
+    p.add_argument("--camera", action="append", help="record only this camera (repeatable)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds")
+    p.add_argument("--frames", type=int, help="stop after this many frames per camera")
+    p.add_argument("--no-calibration", action="store_true", help="do not write the rig calibration")
+
+
+def _calibration(cfg) -> dict:
+    path = cfg.resolve_path(cfg.rig.calibration)
+    if path is None:
+        return {}
+    from mocapd.calibration.formats import load_calibration
+
+    return load_calibration(path)
+
+
+class _Stop:
+    """Signal capture: handlers only set a flag; a second SIGINT exits at once."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self._old: dict = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        if self.event.is_set() and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        log.info("%s: stopping, closing the recording", signal.Signals(signum).name)
+        self.event.set()
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def record(cfg, out: Path, *, cameras: list[str] | None = None, duration_s: float | None = None,
+           max_frames: int | None = None, calibration: bool = True, stop: threading.Event | None = None) -> dict:
+    """Record ``cfg``'s cameras to ``out`` until ``stop`` is set, the duration or
+    frame count is reached, or every (finite) source ended. Returns a summary."""
+    from mocapd.drivers.cameras import open_camera, sync_timelines
+    from mocapd.drivers.recording import McapRecorder
+
+    stop = stop or threading.Event()
+    cams_cfg = [c for c in cfg.cameras if not cameras or c.name in cameras]
+    if not cams_cfg:
+        raise ConfigError("no cameras to record (check [[cameras]] and --camera)")
+    calib = _calibration(cfg) if calibration else {}
+    sources = []
+    try:
+        for c in cams_cfg:
+            src = open_camera(c, calib.get(c.name))
+            sources.append(src)
+            src.open()
+        sync_timelines(sources)
+        counts = {s.name: 0 for s in sources}
+        errors: list[BaseException] = []
+        with McapRecorder(out, cfg.recording, metadata={"cameras": ",".join(counts)}) as rec:
+            if calib:
+                rec.write_calibration({k: v for k, v in calib.items() if k in counts} or calib)
+
+            def pump(src):
+                try:
+                    while not stop.is_set():
+                        f = src.read(0.2)
+                        if f is None:
+                            if src.at_end:
+                                return
+                            continue
+                        rec.write_frame(f)
+                        counts[src.name] += 1
+                        if max_frames is not None and counts[src.name] >= max_frames:
+                            return
+                except BaseException as e:  # noqa: BLE001 - reported by the main thread
+                    errors.append(e)
+                    stop.set()
+
+            threads = [threading.Thread(target=pump, args=(s,), name=f"record:{s.name}", daemon=True)
+                       for s in sources]
+            t0 = time.monotonic()
+            for t in threads:
+                t.start()
+            while any(t.is_alive() for t in threads):
+                if duration_s is not None and time.monotonic() - t0 >= duration_s:
+                    stop.set()
+                stop.wait(0.05)
+                if stop.is_set():
+                    for t in threads:
+                        t.join(2.0)
+                    break
+            elapsed = time.monotonic() - t0
+            if errors:
+                raise errors[0]
+        return {"path": str(out), "frames": counts, "seconds": elapsed, "bytes": out.stat().st_size,
+                "stats": {s.name: s.stats.as_dict() for s in sources}}
+    finally:
+        for s in sources:
+            s.close()
+
+
+def main(args) -> int:
+    from mocapd.daemon.config import load_config
+
+    cfg = load_config(args.config)
+    if args.out:
+        out = Path(args.out)
+    else:
+        folder = cfg.resolve_path(cfg.recording.dir)
+        out = folder / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"
+    with _Stop() as st:
+        s = record(cfg, out, cameras=args.camera, duration_s=args.duration, max_frames=args.frames,
+                   calibration=not args.no_calibration, stop=st.event)
+    frames = ", ".join(f"{k} {v}" for k, v in s["frames"].items())
+    print(f"{s['path']}: {s['seconds']:.1f} s, frames: {frames}, {s['bytes'] / 1e6:.1f} MB", file=sys.stdout)
+    return 0

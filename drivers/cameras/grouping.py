@@ -1,0 +1,130 @@
+"""Several cameras together: frames grouped by capture time into sets.
+
+:class:`FrameGrouper` takes frames from any number of cameras as they come
+(``push``) and hands out :class:`FrameSet` s in time order (``poll``). A set
+holds, for every configured camera, the frame whose timestamp is within
+``tolerance_ms`` of the set's earliest frame, or ``None`` (a gap). A camera's
+slot is a definite gap as soon as that camera has delivered a later frame;
+otherwise the grouper waits for it at most ``max_wait_ms`` after the set's
+first frame arrived (host clock), then emits the set with the gap — so a dead
+camera delays the others by at most ``max_wait_ms`` and never stops them.
+
+Frames that arrive after their set was emitted are dropped and counted
+(``stats["late"]``); each camera keeps at most ``max_pending`` frames
+(oldest dropped, counted in ``stats["overflow"]``).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from mocapd.drivers.frame import Frame
+
+
+@dataclass(frozen=True)
+class FrameSet:
+    """Frames of one instant: ``frames[name]`` is that camera's Frame or None (gap).
+
+    timestamp_ns: the mean capture time of the frames present."""
+
+    timestamp_ns: int
+    frames: dict[str, Frame | None] = field(default_factory=dict)
+
+    @property
+    def present(self) -> list[str]:
+        return [n for n, f in self.frames.items() if f is not None]
+
+    @property
+    def gaps(self) -> list[str]:
+        return [n for n, f in self.frames.items() if f is None]
+
+    @property
+    def complete(self) -> bool:
+        return all(f is not None for f in self.frames.values())
+
+    @property
+    def spread_ms(self) -> float:
+        """Largest difference between the capture times in the set."""
+        ts = [f.timestamp_ns for f in self.frames.values() if f is not None]
+        return (max(ts) - min(ts)) / 1e6 if ts else 0.0
+
+
+class FrameGrouper:
+    """Group frames of ``names`` by timestamp. Thread-safe (push and poll may be
+    called from different threads)."""
+
+    def __init__(self, names, tolerance_ms: float = 8.0, max_wait_ms: float = 40.0, max_pending: int = 8):
+        self.names = list(dict.fromkeys(names))
+        if not self.names:
+            raise ValueError("FrameGrouper needs at least one camera name")
+        self.tol_ns = int(tolerance_ms * 1e6)
+        self.wait_ns = int(max_wait_ms * 1e6)
+        self._q: dict[str, deque[tuple[Frame, int]]] = {n: deque(maxlen=max_pending) for n in self.names}
+        self._emitted_ns: int | None = None     # timestamp of the last emitted set's anchor
+        self._lock = threading.Lock()
+        self.stats = {"sets": 0, "complete": 0, "gaps": 0, "late": 0, "overflow": 0, "unknown": 0}
+
+    def push(self, frame: Frame, now_ns: int | None = None) -> None:
+        """Add one frame (``now_ns``: its arrival time on the host clock; default now)."""
+        now = time.monotonic_ns() if now_ns is None else int(now_ns)
+        with self._lock:
+            q = self._q.get(frame.camera)
+            if q is None:
+                self.stats["unknown"] += 1
+                return
+            if self._emitted_ns is not None and frame.timestamp_ns <= self._emitted_ns + self.tol_ns:
+                self.stats["late"] += 1
+                return
+            if len(q) == q.maxlen:
+                self.stats["overflow"] += 1
+            # keep each camera's queue in time order
+            if q and frame.timestamp_ns < q[-1][0].timestamp_ns:
+                items = sorted([*q, (frame, now)], key=lambda fa: fa[0].timestamp_ns)
+                q.clear()
+                q.extend(items[-q.maxlen:])
+            else:
+                q.append((frame, now))
+
+    def poll(self, now_ns: int | None = None) -> list[FrameSet]:
+        """Every set that is ready at ``now_ns`` (host clock; default now), oldest first."""
+        now = time.monotonic_ns() if now_ns is None else int(now_ns)
+        out: list[FrameSet] = []
+        with self._lock:
+            while True:
+                heads = [(q[0][0].timestamp_ns, q[0][1]) for q in self._q.values() if q]
+                if not heads:
+                    break
+                anchor, arrived = min(heads)
+                members: dict[str, Frame | None] = {}
+                undecided = False
+                for n in self.names:
+                    q = self._q[n]
+                    if q and q[0][0].timestamp_ns <= anchor + self.tol_ns:
+                        members[n] = q[0][0]
+                    elif q:
+                        members[n] = None           # it already moved past this instant
+                    else:
+                        members[n] = None
+                        undecided = True
+                if undecided and now - arrived < self.wait_ns:
+                    break
+                for n, f in members.items():
+                    if f is not None:
+                        self._q[n].popleft()
+                ts = [f.timestamp_ns for f in members.values() if f is not None]
+                fs = FrameSet(int(round(sum(ts) / len(ts))), members)
+                self._emitted_ns = anchor
+                self.stats["sets"] += 1
+                if fs.complete:
+                    self.stats["complete"] += 1
+                else:
+                    self.stats["gaps"] += len(fs.gaps)
+                out.append(fs)
+        return out
+
+    def flush(self) -> list[FrameSet]:
+        """Emit everything pending now, gaps and all (end of a replay)."""
+        return self.poll(now_ns=2**62)

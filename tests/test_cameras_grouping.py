@@ -1,0 +1,104 @@
+"""FrameGrouper: sets by timestamp within tolerance, gaps, dead cameras, late frames."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mocapd.daemon.config import CameraConfig
+from mocapd.drivers.cameras import open_camera, sync_timelines
+from mocapd.drivers.cameras.grouping import FrameGrouper, FrameSet
+from mocapd.drivers.frame import Frame
+
+IMG = np.zeros((4, 4, 3), np.uint8)
+MS = 1_000_000
+
+
+def fr(cam, t_ms, seq=0):
+    return Frame(cam, IMG, int(t_ms * MS), seq)
+
+
+def test_jittered_cameras_form_complete_sets():
+    rng = np.random.default_rng(3)
+    g = FrameGrouper(["a", "b", "c"], tolerance_ms=8, max_wait_ms=40)
+    period = 1000 / 30
+    sets: list[FrameSet] = []
+    for i in range(60):
+        t = 1000 + i * period
+        for cam in rng.permutation(["a", "b", "c"]):      # arrival order varies
+            g.push(fr(cam, t + rng.uniform(-3, 3), i), now_ns=int(t * MS))
+        sets += g.poll(now_ns=int((t + 1) * MS))
+    sets += g.flush()
+    assert len(sets) == 60 and all(s.complete for s in sets)
+    assert max(s.spread_ms for s in sets) <= 8
+    assert [s.frames["a"].seq for s in sets] == list(range(60))
+    ts = [s.timestamp_ns for s in sets]
+    assert ts == sorted(ts)
+    assert g.stats["complete"] == 60 and g.stats["late"] == 0
+
+
+def test_dropped_frame_is_a_gap_without_waiting():
+    g = FrameGrouper(["a", "b"], tolerance_ms=5, max_wait_ms=1000)
+    g.push(fr("a", 0), now_ns=0)
+    g.push(fr("a", 33), now_ns=33 * MS)
+    g.push(fr("b", 33), now_ns=33 * MS)      # b skipped the frame at t=0
+    out = g.poll(now_ns=34 * MS)             # long before max_wait
+    assert len(out) == 2
+    assert out[0].frames["b"] is None and out[0].frames["a"].timestamp_ns == 0 and out[0].gaps == ["b"]
+    assert out[1].complete and out[1].timestamp_ns == 33 * MS
+
+
+def test_dead_camera_emits_on_timeout():
+    g = FrameGrouper(["a", "b"], tolerance_ms=5, max_wait_ms=40)
+    for i in range(3):
+        g.push(fr("a", i * 33), now_ns=i * 33 * MS)
+        g.push(fr("b", i * 33), now_ns=i * 33 * MS)
+    assert len(g.poll(now_ns=70 * MS)) == 3
+    g.push(fr("a", 100), now_ns=100 * MS)       # b died
+    assert g.poll(now_ns=120 * MS) == []        # still waiting for b (20 ms < 40 ms)
+    out = g.poll(now_ns=141 * MS)               # waited max_wait_ms
+    assert len(out) == 1 and out[0].frames["a"] is not None and out[0].frames["b"] is None
+    g.push(fr("a", 133), now_ns=133 * MS)
+    g.push(fr("a", 166), now_ns=166 * MS)
+    out = g.poll(now_ns=300 * MS)
+    assert [s.frames["a"].timestamp_ns // MS for s in out] == [133, 166] and all(s.gaps == ["b"] for s in out)
+
+
+def test_late_frame_is_dropped_and_counted():
+    g = FrameGrouper(["a", "b"], tolerance_ms=5, max_wait_ms=10)
+    g.push(fr("a", 0), now_ns=0)
+    assert len(g.poll(now_ns=11 * MS)) == 1     # emitted with a gap for b
+    g.push(fr("b", 2), now_ns=12 * MS)          # b's frame for that instant comes too late
+    assert g.stats["late"] == 1
+    g.push(fr("unknown", 3))
+    assert g.stats["unknown"] == 1
+
+
+def test_out_of_order_push_within_a_camera():
+    g = FrameGrouper(["a"], tolerance_ms=5, max_wait_ms=10)
+    g.push(fr("a", 33), now_ns=0)
+    g.push(fr("a", 0), now_ns=0)
+    out = g.flush()
+    assert [s.frames["a"].timestamp_ns // MS for s in out] == [0, 33]
+
+
+def test_synthetic_rig_groups_into_complete_sets():
+    cams = [open_camera(CameraConfig(name=f"c{i}", kind="synthetic", path="toy", width=96, height=72,
+                                     fps=30, realtime=False, orbit_deg=90 * i)).open() for i in range(3)]
+    try:
+        sync_timelines(cams)
+        g = FrameGrouper([c.name for c in cams], tolerance_ms=8, max_wait_ms=40)
+        sets = []
+        for _ in range(5):
+            for c in cams:
+                g.push(c.read(1.0))
+            sets += g.poll()
+        sets += g.flush()
+    finally:
+        for c in cams:
+            c.close()
+    assert len(sets) == 5 and all(s.complete and s.spread_ms == 0 for s in sets)
+    # the same instant seen from three sides: same ground-truth pose, different images
+    s = sets[2]
+    poses = [s.frames[n].meta["gt"]["pose_aa"] for n in ("c0", "c1", "c2")]
+    assert np.array_equal(poses[0], poses[1]) and np.array_equal(poses[1], poses[2])
+    assert not np.array_equal(s.frames["c0"].image_bgr, s.frames["c1"].image_bgr)

@@ -1,0 +1,88 @@
+"""``mocapd record``: cameras from a config to MCAP; signals close the file cleanly."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.daemon.cli import main as cli_main
+from mocapd.drivers.recording import read_recording
+
+CONFIG = """\
+[[cameras]]
+name = "left"
+kind = "fake"
+width = 160
+height = 120
+fps = 30
+
+[[cameras]]
+name = "right"
+kind = "synthetic"
+path = "toy"
+width = 160
+height = 120
+fps = 30
+orbit_deg = 60
+"""
+
+
+def write_config(tmp_path, extra=""):
+    p = tmp_path / "rig.toml"
+    p.write_text(CONFIG + textwrap.dedent(extra))
+    return p
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_closes_the_file_cleanly(tmp_path, sig):
+    cfg = write_config(tmp_path)
+    out = tmp_path / "take.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "record", "-c", str(cfg), "-o", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        t_end = time.monotonic() + 30
+        while time.monotonic() < t_end and (not out.exists() or out.stat().st_size < 20_000):
+            time.sleep(0.05)
+        time.sleep(0.3)
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "take.mcap" in stdout and "left" in stdout
+    r = read_recording(out)
+    assert r.complete and r.lost_bytes == 0              # footer written: a clean close
+    assert len(r.frames["left"]) > 5 and len(r.frames["right"]) > 5
+
+
+def test_frames_limit_and_calibration(tmp_path):
+    from mocapd.calibration.formats import save_calibration
+
+    cams = {"left": CameraModel.from_fov("left", (160, 120), 60.0),
+            "right": CameraModel.from_fov("right", (160, 120), 50.0).with_pose(np.eye(3), [0.1, 0.0, 3.0])}
+    save_calibration(cams, tmp_path / "calib.toml")
+    cfg = write_config(tmp_path, '\n[rig]\ncalibration = "calib.toml"\n')
+    out = tmp_path / "x.mcap"
+    assert cli_main(["record", "-c", str(cfg), "-o", str(out), "--frames", "6"]) == 0
+    r = read_recording(out)
+    assert r.complete and {k: len(v) for k, v in r.frames.items()} == {"left": 6, "right": 6}
+    assert np.allclose(r.calibration["right"].t, [0.1, 0.0, 3.0])
+    # frames carry the rig calibration, and the synthetic view was rendered with it
+    assert np.allclose(r.frames["right"][0].camera_model.K, cams["right"].K)
+    ts_l = [f.timestamp_ns for f in r.frames["left"]]
+    ts_r = [f.timestamp_ns for f in r.frames["right"]]
+    assert ts_l == ts_r                                   # one shared timeline
+
+
+def test_unknown_camera_is_a_clear_error(tmp_path, capsys):
+    cfg = write_config(tmp_path)
+    assert cli_main(["record", "-c", str(cfg), "-o", str(tmp_path / "y.mcap"), "--camera", "nope"]) == 2
+    assert "no cameras to record" in capsys.readouterr().err

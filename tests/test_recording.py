@@ -1,0 +1,247 @@
+"""MCAP recorder and reader: round trip, Foxglove schemas, chunking, truncation, a killed writer."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.daemon.config import CameraConfig, RecordingConfig
+from mocapd.daemon.errors import RecordingError
+from mocapd.drivers.cameras import open_camera
+from mocapd.drivers.recording import SCHEMAS, McapRecorder, iter_recording, read_recording
+from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS, BodyPose, Keypoints2p5D, Keypoints3D
+
+RNG = np.random.default_rng(7)
+
+
+def kp2(cam, ts, seq):
+    return Keypoints2p5D(cam, ts, RNG.uniform(0, 100, (26, 2)), RNG.normal(size=26), RNG.uniform(size=26),
+                         world_m=RNG.normal(size=(26, 3)), presence=0.9, seq=seq)
+
+
+def kp3(ts, seq):
+    xyz = RNG.normal(size=(26, 3))
+    xyz[3] = np.nan                                  # a missing keypoint survives as NaN
+    return Keypoints3D(ts, xyz, RNG.uniform(size=26), frame="world", cameras=("a", "b"),
+                       uv_px=RNG.uniform(0, 100, (2, 26, 2)), uv_conf=RNG.uniform(size=(2, 26)), seq=seq)
+
+
+def pose(ts, seq):
+    aa = RNG.normal(scale=0.3, size=(24, 3))
+    R = Rotation.from_rotvec(aa).as_matrix()
+    offs = RNG.normal(scale=0.1, size=(24, 3))
+    J = np.zeros((24, 3))
+    G = np.zeros((24, 3, 3))
+    for j, p in enumerate(SMPL_PARENTS):
+        G[j] = R[j] if p < 0 else G[p] @ R[j]
+        J[j] = np.array([0.1, 0.9, 0.2]) if p < 0 else J[p] + G[p] @ offs[j]
+    return BodyPose(ts, aa, RNG.normal(size=10), J[0], 1.02, J, RNG.normal(size=(26, 3)), seq=seq)
+
+
+@pytest.fixture
+def frames():
+    cfg = CameraConfig(name="a", kind="synthetic", path="toy", width=96, height=72, realtime=False, depth=True)
+    with open_camera(cfg) as cam:
+        return [cam.read(1.0) for _ in range(5)]
+
+
+def test_round_trip_every_topic(tmp_path, frames):
+    path = tmp_path / "rec.mcap"
+    cams = {"a": frames[0].camera_model, "b": CameraModel.from_fov("b", (96, 72), 50.0)}
+    kps, k3, ps = [], [], []
+    with McapRecorder(path, RecordingConfig(jpeg_quality=95)) as rec:
+        rec.write_calibration(cams)
+        for i, f in enumerate(frames):
+            rec.write_frame(f)
+            kps.append(kp2("a", f.timestamp_ns, i))
+            k3.append(kp3(f.timestamp_ns, i))
+            ps.append(pose(f.timestamp_ns, i))
+            rec.write_keypoints(kps[-1])
+            rec.write_keypoints3d(k3[-1])
+            rec.write_pose(ps[-1])
+            rec.write_pose(ps[-1], topic="/pose_refined")
+    r = read_recording(path)
+    assert r.complete and r.lost_bytes == 0 and r.lost_messages == 0
+    assert set(r.topics) == {"/calibration", "/a/calibration", "/b/calibration", "/a/image", "/a/depth",
+                             "/a/keypoints", "/keypoints3d", "/pose", "/skeleton", "/pose_refined",
+                             "/pose_refined/skeleton"}
+    assert r.cameras == ["a"] and len(r.frames["a"]) == 5
+    for f, g in zip(frames, r.frames["a"], strict=True):
+        assert g.timestamp_ns == f.timestamp_ns and g.seq == f.seq
+        err = np.abs(g.image_bgr.astype(int) - f.image_bgr.astype(int)).mean()
+        assert err < 3.0                                         # JPEG q95
+        assert np.allclose(g.depth_m, f.depth_m, atol=1e-3)      # 16-bit mm PNG
+    for n, c in cams.items():
+        assert np.array_equal(r.calibration[n].K, c.K) and np.array_equal(r.calibration[n].R, c.R)
+    for a, b in zip(kps, r.keypoints["a"], strict=True):
+        assert np.array_equal(a.uv_px, b.uv_px) and np.array_equal(a.world_m, b.world_m) and a.seq == b.seq
+    for a, b in zip(k3, r.keypoints3d, strict=True):
+        assert np.array_equal(a.xyz_m, b.xyz_m, equal_nan=True) and np.array_equal(a.uv_px, b.uv_px)
+        assert b.cameras == ("a", "b")
+    for a, b in zip(ps, r.poses["/pose"], strict=True):
+        assert np.array_equal(a.pose_aa, b.pose_aa) and a.scale == b.scale and np.array_equal(a.joints_m, b.joints_m)
+    assert len(r.poses["/pose_refined"]) == 5
+
+
+def test_file_is_standard_mcap_with_foxglove_schemas(tmp_path, frames):
+    from mcap.reader import make_reader
+
+    path = tmp_path / "rec.mcap"
+    with McapRecorder(path) as rec:
+        for i, f in enumerate(frames):
+            rec.write_frame(f)
+            rec.write_pose(pose(f.timestamp_ns, i))
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        schemas = {s.name: s for s in summary.schemas.values()}
+        chans = {c.topic: schemas_by_id for c in summary.channels.values()
+                 for schemas_by_id in [summary.schemas[c.schema_id].name]}
+        assert chans["/a/image"] == "foxglove.CompressedImage"
+        assert chans["/skeleton"] == "foxglove.FrameTransforms"
+        assert chans["/pose"] == "mocapd.SmplPose"
+        assert all(s.encoding == "jsonschema" for s in schemas.values())
+        assert all(c.message_encoding == "json" for c in summary.channels.values())
+        assert summary.statistics.message_count == sum(1 for _ in reader.iter_messages())
+        for sch, ch, msg in make_reader(open(path, "rb")).iter_messages():
+            payload = json.loads(msg.data)
+            props = json.loads(sch.data)["properties"]
+            assert set(payload) <= set(props), (ch.topic, set(payload) - set(props))
+            if sch.name == "foxglove.CompressedImage":
+                assert payload["format"] in ("jpeg", "png") and isinstance(payload["data"], str)
+                assert set(payload["timestamp"]) == {"sec", "nsec"}
+            if sch.name.startswith("mocapd."):
+                assert payload["kind"] == props["kind"]["const"]
+    assert set(SCHEMAS) >= set(schemas)
+
+
+def test_skeleton_transforms_rebuild_the_joints(tmp_path):
+    p = pose(123, 0)
+    with McapRecorder(tmp_path / "s.mcap") as rec:
+        rec.write_pose(p)
+    (msg,) = [m for m in iter_recording(tmp_path / "s.mcap") if m.topic == "/skeleton"]
+    tf = {t["child_frame_id"]: t for t in msg.payload["transforms"]}
+    assert len(tf) == 24
+    G, J = {}, {}
+    for j, name in enumerate(SMPL_JOINTS):        # compose parent→child transforms
+        t = tf[name]
+        R = Rotation.from_quat([t["rotation"][k] for k in "xyzw"]).as_matrix()
+        x = np.array([t["translation"][k] for k in "xyz"])
+        if SMPL_PARENTS[j] < 0:
+            assert t["parent_frame_id"] == "world"
+            G[j], J[j] = R, x
+        else:
+            pj = SMPL_PARENTS[j]
+            assert t["parent_frame_id"] == SMPL_JOINTS[pj]
+            G[j], J[j] = G[pj] @ R, J[pj] + G[pj] @ x
+    assert np.allclose(np.stack([J[j] for j in range(24)]), p.joints_m, atol=1e-9)
+
+
+def test_chunks_are_closed_by_time_even_when_idle(tmp_path, frames):
+    path = tmp_path / "live.mcap"
+    rec = McapRecorder(path, RecordingConfig(chunk_seconds=0.2))
+    try:
+        for f in frames[:3]:
+            rec.write_frame(f)
+        time.sleep(0.5)                   # no more writes: the flusher must close the chunk
+        r = read_recording(path)          # the file is still open for writing
+        assert not r.complete and len(r.frames["a"]) == 3
+        assert r.lost_bytes == 0          # ends on a whole chunk
+    finally:
+        rec.close()
+    rec.close()                           # idempotent
+    with pytest.raises(RecordingError):
+        rec.write_frame(frames[0])
+
+
+def test_truncated_anywhere_reads_a_prefix(tmp_path, frames):
+    path = tmp_path / "full.mcap"
+    with McapRecorder(path, RecordingConfig(chunk_bytes=4000)) as rec:   # several small chunks
+        for _ in range(4):
+            for f in frames:
+                rec.write_frame(f)
+    data = path.read_bytes()
+    full = read_recording(path, images=False)
+    n_full = full.report.messages
+    counts = []
+    for cut in np.linspace(20, len(data) - 1, 25).astype(int):
+        p = tmp_path / "cut.mcap"
+        p.write_bytes(data[:cut])
+        r = read_recording(p, images=False)
+        assert not r.complete and r.report.error
+        assert r.lost_bytes == cut - r.report.read_bytes and r.lost_bytes >= 0
+        counts.append(r.report.messages)
+    assert counts == sorted(counts) and counts[-1] <= n_full and counts[-1] > 0
+    assert any(c > 0 for c in counts[: len(counts) // 2])               # early chunks survive
+
+
+def test_corrupt_chunk_stops_with_earlier_chunks_kept(tmp_path, frames):
+    path = tmp_path / "c.mcap"
+    with McapRecorder(path, RecordingConfig(chunk_bytes=4000)) as rec:
+        for _ in range(3):
+            for f in frames:
+                rec.write_frame(f)
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 64] = b"\xff" * 64
+    path.write_bytes(bytes(data))
+    r = read_recording(path, images=False)
+    assert not r.complete and r.report.messages > 0 and r.lost_bytes > 0
+
+
+def test_not_mcap_is_an_error(tmp_path):
+    p = tmp_path / "x.mcap"
+    p.write_bytes(b"hello world, not mcap")
+    with pytest.raises(RecordingError, match="not an MCAP"):
+        read_recording(p)
+    with pytest.raises(RecordingError):
+        read_recording(tmp_path / "missing.mcap")
+
+
+CHILD = textwrap.dedent("""
+    import sys, time
+    from mocapd.daemon.config import CameraConfig, RecordingConfig
+    from mocapd.drivers.cameras import open_camera
+    from mocapd.drivers.recording import McapRecorder
+    cam = open_camera(CameraConfig(name="k", kind="fake", width=160, height=120, fps=30)).open()
+    rec = McapRecorder(sys.argv[1], RecordingConfig(chunk_seconds=0.5))
+    while True:
+        f = cam.read(1.0)
+        rec.write_frame(f)
+        print(f.timestamp_ns, flush=True)
+""")
+
+
+def test_killed_writer_loses_under_a_second(tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(path)], stdout=subprocess.PIPE, text=True)
+    written = []
+    try:
+        t_end = time.monotonic() + 30
+        while len(written) < 60 and time.monotonic() < t_end:   # ~2 s of 30 fps
+            line = proc.stdout.readline()
+            if not line:
+                break
+            written.append(int(line))
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        proc.stdout.close()
+    assert len(written) >= 60, "child did not write"
+    r = read_recording(path)
+    assert not r.complete
+    got = [f.timestamp_ns for f in r.frames["k"]]
+    assert got == written[: len(got)]                          # a prefix, in order, nothing invented
+    lost_s = (written[-1] - got[-1]) / 1e9
+    assert lost_s < 1.0, f"lost {lost_s:.2f} s of frames"
+    assert r.lost_bytes >= 0 and r.report.error
