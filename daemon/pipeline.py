@@ -529,7 +529,7 @@ class Pipeline:
         self._fit_box: Mailbox = Mailbox("fit", lossless=lossless)
         self._threads: list[threading.Thread] = []
         self.fitter = None
-        self.estopped = False
+        self._estop_flag = False
 
     # -- set-up ---------------------------------------------------------
     def _load_calibration(self) -> dict:
@@ -909,16 +909,22 @@ class Pipeline:
     # -- control ----------------------------------------------------------
     def estop(self, latched: bool = True) -> None:
         """Emergency stop: every hardware sink goes to its safe state at once."""
-        self.estopped = True
+        self._estop_flag = True
         log.warning("EMERGENCY STOP (latched=%s)", latched)
         if self._fanout is not None:
             self._fanout.estop(latched=latched)
 
     def clear_estop(self) -> None:
-        self.estopped = False
+        self._estop_flag = False
         fn = getattr(self._fanout, "clear_estop", None)
         if fn is not None:
             fn()
+        log.warning("emergency stop cleared")
+
+    @property
+    def estopped(self) -> bool:
+        v = getattr(self._fanout, "estopped", None)
+        return bool(v) if isinstance(v, bool) else self._estop_flag
 
     # -- shutdown ---------------------------------------------------------
     def wait_done(self, timeout: float | None = None) -> bool:

@@ -82,6 +82,31 @@ class _RegistryProxy:
             yield from p.metrics.registry.collect()
 
 
+class _PipelineProxy:
+    """What the control socket talks to: always the current pipeline (reloads replace it)."""
+
+    def __init__(self, svc: Service):
+        self.svc = svc
+
+    @property
+    def estopped(self) -> bool:
+        p = self.svc.pipeline
+        return bool(p is not None and p.estopped)
+
+    def estop(self, latched: bool = True) -> None:
+        if latched:
+            self.svc.request_estop()
+        else:
+            self.svc.clear_estop()
+
+    def clear_estop(self) -> None:
+        self.svc.clear_estop()
+
+    def stats(self) -> dict:
+        p = self.svc.pipeline
+        return p.stats() if p is not None else {}
+
+
 class Service:
     """The daemon. ``components`` replaces the real stages (tests use fakes)."""
 
@@ -95,6 +120,7 @@ class Service:
         self.pipeline: Pipeline | None = None
         self.metrics_server = None
         self.preview = None
+        self.control = None
         self.should_exit = False
         self.force_exit = False
         self.reload_requested = False
@@ -186,6 +212,7 @@ class Service:
         self._start_preview(self.cfg)
         self.pipeline = self._build(self.cfg)
         self._start_metrics(self.cfg)
+        self._start_control()
         log.info("mocapd running (pid %d, config %s)", os.getpid(), self.cfg.source)
 
     def _start_metrics(self, cfg: Config) -> None:
@@ -202,6 +229,27 @@ class Service:
             log.info("metrics on %s", self.metrics_server.url)
         except OSError as e:
             log.error("metrics: cannot listen on %s:%d: %s (running without)", cfg.metrics.host, cfg.metrics.port, e)
+
+    def _start_control(self) -> None:
+        try:
+            from mocapd.daemon.control import start_control
+        except ImportError as e:
+            log.info("control socket not available: %s", e)
+            return
+        px = _PipelineProxy(self)
+        try:
+            self.control = start_control(px, on_estop=self.request_estop, on_clear=self.clear_estop,
+                                         status_extra=lambda: {"status": self.pipeline.status_line()})
+        except MocapError as e:  # e-stop by SIGUSR1 still works
+            log.error("control socket: %s (mocapd estop will not reach this daemon)", e)
+
+    def clear_estop(self) -> None:
+        """Clear the latched e-stop (``mocapd estop --clear``)."""
+        self.estop_latched = False
+        if self.pipeline is not None:
+            self.pipeline.clear_estop()
+        if self.preview is not None:
+            self.preview.set_estop(False)
 
     def _start_preview(self, cfg: Config) -> None:
         if not cfg.preview.enabled:
@@ -282,6 +330,8 @@ class Service:
             return False
         log.info("reloading config %s", new.source)
         self.notify.reloading()
+        if self.pipeline is not None:  # a latched e-stop survives the reload
+            self.estop_latched = self.pipeline.estopped
         self.ready_sent = False
         self._teardown_pipeline(force=False)
         try:
@@ -312,6 +362,9 @@ class Service:
         if self.metrics_server is not None:
             self.metrics_server.close()
             self.metrics_server = None
+        if self.control is not None:
+            self.control.stop()
+            self.control = None
         if self.preview is not None:
             try:
                 self.preview.stop()

@@ -75,11 +75,24 @@ def test_replay_config_rejects_what_it_cannot_play(tmp_path):
 @pytest.mark.realdata
 def test_replay_cli_on_the_demo_clip_is_deterministic(tmp_path, pose2sim_demo):
     pytest.importorskip("mocapd.fitting.streaming")
+    from mocapd.daemon.errors import MocapError
+    from mocapd.fitting.body_model import load_body_model
+
+    cfg = []
+    try:
+        load_body_model("open")
+    except MocapError:  # the shipped body is not built yet: the toy body keeps the path real
+        from mocapd.fitting.body_model import save_body_model
+        from mocapd.fitting.toy_body import make_toy_body
+
+        save_body_model(make_toy_body(), tmp_path / "toy.npz")
+        (tmp_path / "c.toml").write_text(f'[fitting]\nbody = "{tmp_path / "toy.npz"}"\n')
+        cfg = ["--config", str(tmp_path / "c.toml")]
     vid = pose2sim_demo / "videos" / "cam01.mp4"
     outs = []
     for k in range(2):
         out = tmp_path / f"p{k}.npz"
-        r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "replay", str(vid), "--fast",
+        r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "replay", str(vid), "--fast", *cfg,
                             "--max-frames", "10", "--no-outputs", "--out-poses", str(out)],
                            capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr[-2000:]

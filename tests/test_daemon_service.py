@@ -47,6 +47,11 @@ enabled = false
 """
 
 
+@pytest.fixture(autouse=True)
+def _runtime_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(tmp_path / "run"))
+
+
 def write_cfg(path: Path, lost=0.5, metrics="false", extra="") -> Path:
     path.write_text(CFG.format(lost=lost, metrics=metrics) + extra)
     return path
@@ -260,3 +265,55 @@ def test_invalid_config_is_refused_at_start_naming_the_key(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert "model.min_presense" in r.stderr and "unknown key" in r.stderr and f"{bad}:" in r.stderr
+
+
+def test_control_socket_estop_and_clear_reach_the_pipeline(tmp_path):
+    from mocapd.daemon.control import send_command
+
+    rig = FakeRig(fps=100)
+    svc = Service(write_cfg(tmp_path / "m.toml"), make_components(rig), Notifier(env={}))
+    seen = {}
+
+    def script():
+        assert svc.started.wait(5)
+        sock = tmp_path / "run" / "control.sock"
+        assert wait_until(sock.exists, 3)
+        seen["estop"] = send_command("estop", sock)["estop"]
+        assert wait_until(lambda: svc.pipeline.estopped, 3)
+        seen["clear"] = send_command("clear", sock)["estop"]
+        seen["status"] = send_command("status", sock).get("status", "")
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    assert svc.run() == 0
+    t.join(5)
+    assert seen["estop"] in (True, False) and seen["clear"] is False and "poses/s" in seen["status"]
+    assert not (tmp_path / "run" / "control.sock").exists()
+
+
+def test_sigterm_during_recording_leaves_a_complete_readable_file(tmp_path):
+    rec_mod = pytest.importorskip("mocapd.drivers.recording")
+    rig = FakeRig(fps=100)
+    cfg = write_cfg(tmp_path / "m.toml", extra=f"""
+[recording]
+enabled = true
+dir = "{tmp_path / 'rec'}"
+chunk_seconds = 5.0
+""")
+    svc = Service(cfg, make_components(rig, recorder=rec_mod.McapRecorder), Notifier(env={}))
+
+    def script():
+        assert svc.started.wait(5)
+        assert wait_until(lambda: svc.pipeline.published > 30, 5)
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    assert svc.run() == 0
+    t.join(5)
+    files = list((tmp_path / "rec").glob("*.mcap"))
+    assert len(files) == 1
+    rec = rec_mod.read_recording(files[0])
+    assert rec.report.complete and rec.report.lost_messages == 0
+    frames = sum(len(v) for v in rec.frames.values())
+    poses = sum(len(v) for v in rec.poses.values()) if isinstance(rec.poses, dict) else len(rec.poses)
+    assert frames > 30 and poses > 30
