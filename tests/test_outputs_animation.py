@@ -286,3 +286,21 @@ def test_amass_npz(tmp_path):
     np.testing.assert_allclose(z["trans"], [p.trans_m for p in poses])
     # the stored poses reproduce the joints with an independent FK
     np.testing.assert_allclose(fk(z["poses"][7], trans=z["trans"][7]), poses[7].joints_m, atol=1e-9)
+
+
+def test_websocket_port_in_use_is_retried_not_fatal():
+    blocker = socket.socket()
+    blocker.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    blocker.bind(("127.0.0.1", 0))
+    blocker.listen(1)
+    port = blocker.getsockname()[1]
+    (s,) = build_sinks([OutputConfig(kind="websocket", tcp_port=port)])
+    s.start()
+    try:
+        assert wait_for(lambda: s.stats()["errors"] >= 2, 5.0)  # reported and retried with back-off
+        assert not s.connected
+        blocker.close()
+        assert wait_for(lambda: s.connected, 10.0)
+    finally:
+        blocker.close()
+        s.stop(1.0)

@@ -399,3 +399,26 @@ def test_link_that_does_not_fit_warns_at_open(caplog):
     with caplog.at_level(logging.WARNING):
         hw_sink("ssc32", 24, rate_hz=100)
     assert "does not fit its link" in caplog.text
+
+
+def test_threaded_sink_ticks_without_poses_so_the_watchdog_acts():
+    chans = [c.model_copy(update={"max_speed": 20000.0}) for c in channels("maestro", 2)]
+    s = hw_sink("maestro", chans=chans, rate_hz=100, watchdog_s=0.1, hold_s=0.1, ramp_s=0.1, ease_fraction=1.0)
+    bent = make_pose(np.full((24, 3), 0.7))
+    target = np.clip(s.retarget.commands(bent.pose_aa), s.retarget.lo, s.retarget.hi)
+    assert np.abs(target - s.retarget.neutral).max() > 100
+    s.start()
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.4:
+            s.submit(bent)
+            time.sleep(0.01)
+        np.testing.assert_allclose(s.last_command, target, atol=0.5)
+        sent = s.stats()["commands_sent"]
+        time.sleep(0.5)  # silence: watchdog 0.1 s + hold 0.1 s, then ease
+        st_ = s.stats()
+        assert st_["state"] == "neutral" and st_["commands_sent"] - sent >= 30  # kept ticking
+        np.testing.assert_allclose(s.last_command, s.retarget.neutral)
+        assert 50 <= st_["rate_hz"] <= 130
+    finally:
+        s.stop(0.2)

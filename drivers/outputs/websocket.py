@@ -166,6 +166,10 @@ class WebSocketSink(EventSink):
         self._ws_thread = threading.Thread(target=main, name=f"ws-{self.name}", daemon=True)
         self._ws_thread.start()
         if not ready.wait(5.0) or err:
+            self._ws_thread.join(1.0)
+            if not self._loop.is_running():
+                self._loop.close()
+            self._loop = None
             raise DeviceNotAvailable(f"websocket {self.host}:{self.port}: {err[0] if err else 'start timeout'}")
         log.info("websocket pose stream on ws://%s:%d", self.host, self.port)
 
