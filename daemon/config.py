@@ -85,13 +85,13 @@ class FittingConfig(Section):
 
     body: str = Field("open", description='"open" (shipped) or a path to a body-model npz / SMPL .npz / .pkl')
     iters: int = Field(5, ge=0, description="refinement iterations per frame (0 = KAMA only)")
-    solver: Literal["adam", "lm"] = Field("adam", description="refinement solver")
+    solver: Literal["adam", "lm"] = Field("lm", description="refinement solver: lm (Levenberg-Marquardt, default: wins bench/fitting.py) or adam (the paper's)")
     lr: float = Field(0.02, gt=0, description="Adam learning rate")
     w_2d: float = Field(1.0, ge=0, description="weight of the 2D reprojection term L2D")
     w_3d: float = Field(500.0, ge=0, description="weight of the 3D keypoint term L3D")
     w_pose: float = Field(5.0, ge=0, description="weight of the pose prior Lpose")
     w_shape: float = Field(4.78, ge=0, description="weight of the shape prior Lshape")
-    w_temporal: float = Field(10.0, ge=0, description="weight of the pull towards the previous frame")
+    w_temporal: float = Field(1.0, ge=0, description="weight of the pull towards the previous frame's pose (per rad^2)")
     fit_shape: bool = Field(True, description="optimise betas (else keep them fixed)")
     min_conf: float = Field(0.2, ge=0, le=1, description="keypoints below this confidence are treated as missing")
 

@@ -1,0 +1,168 @@
+"""Streaming per-frame fitting for the daemon: KAMA on (re)acquisition, warm-started refinement.
+
+``StreamingFitter(body, cfg).fit(kp: Keypoints3D, cameras=None) -> BodyPose``, one call per
+frame; the fitter keeps its own state (previous solution, running shape):
+
+1. keypoints below ``cfg.min_conf`` (or non-finite) count as missing;
+2. fewer than :data:`MIN_KEYPOINTS` left: the previous pose is held and reported
+   ``tracking="lost"`` (the rest pose if there is none yet);
+3. first frame, after a loss or after :meth:`reset`: KAMA gives the start;
+   otherwise the previous frame's solution does (warm start) and the temporal
+   term ``w_temporal |theta - theta_prev|^2`` keeps the pose from jumping;
+4. ``cfg.iters`` refinement iterations (``cfg.solver``: "lm" or "adam"), with
+   L2D on every camera of ``kp.cameras`` found in ``cameras`` (its CameraModel
+   gives K, distortion and extrinsics; ``kp.frame`` is "world" or
+   "camera:<name>");
+5. a warm start that ends far from the keypoints (RMS above
+   :data:`REINIT_RMS_M`, e.g. after a fast turn) is redone from KAMA.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from mocapd.fitting.kama import Kama, sanitize
+from mocapd.fitting.refine import FitState, FrameData, Refiner, View
+from mocapd.fitting.types import N_BETAS, N_JOINTS, BodyPose, Keypoints3D
+
+__all__ = ["StreamingFitter", "MIN_KEYPOINTS", "REINIT_RMS_M", "views_for"]
+
+log = logging.getLogger(__name__)
+
+MIN_KEYPOINTS = 6
+REINIT_RMS_M = 0.06
+
+
+def views_for(kp: Keypoints3D, cameras: dict | None) -> list[View]:
+    """The L2D views of a frame: each camera of ``kp.cameras`` with a CameraModel in
+    ``cameras``; observed pixels undistorted; extrinsics from ``kp.frame`` to the camera."""
+    if not cameras or kp.uv_px is None or not kp.cameras:
+        return []
+    if kp.frame == "world":
+        R0, t0 = np.eye(3), np.zeros(3)
+    elif kp.frame.startswith("camera:") and kp.frame[7:] in cameras:
+        c0 = cameras[kp.frame[7:]]
+        R0, t0 = c0.R, c0.t  # world -> frame camera
+    else:
+        return []
+    views = []
+    for i, name in enumerate(kp.cameras):
+        cam = cameras.get(name)
+        if cam is None:
+            continue
+        conf = np.where(np.isfinite(kp.uv_px[i]).all(-1), kp.uv_conf[i], 0.0)
+        uv = np.where(np.isfinite(kp.uv_px[i]), kp.uv_px[i], 0.0)
+        n = cam.undistort_points(uv)  # normalised (x/z, y/z)
+        uv_u = np.concatenate([n, np.ones((n.shape[0], 1))], -1) @ cam.K.T
+        R = cam.R @ R0.T  # frame -> camera
+        t = cam.t - R @ t0
+        views.append(View(cam.K, R, t, uv_u[:, :2], conf))
+    return views
+
+
+class StreamingFitter:
+    """One person, one call per frame; see the module docstring.
+
+    ``betas``: a known body shape (10,), fixed when ``cfg.fit_shape`` is False,
+    else the starting estimate (the shape then follows the refinement)."""
+
+    def __init__(self, body, cfg=None, betas=None) -> None:
+        from mocapd.daemon.config import FittingConfig
+        from mocapd.fitting import load_body_model
+
+        self.cfg = cfg if cfg is not None else FittingConfig()
+        self.body = load_body_model(body) if isinstance(body, str) else body
+        self.kama = Kama(self.body)
+        c = self.cfg
+        self.refiner = Refiner(self.body, kin=self.kama.kin, w_2d=c.w_2d, w_3d=c.w_3d,
+                               w_pose=c.w_pose, w_shape=c.w_shape, w_temporal=c.w_temporal,
+                               fit_shape=c.fit_shape)  # fmt: skip
+        self._betas0 = np.zeros(self.refiner.nb)
+        if betas is not None:  # a known shape: the start (fit_shape) or fixed (not fit_shape)
+            b = np.asarray(betas, dtype=np.float64).ravel()[: self.refiner.nb]
+            self._betas0[: b.size] = b
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the previous solution (the next frame starts from KAMA)."""
+        self._prev: FitState | None = None
+        self._lost = False
+        self._betas = self._betas0.copy()
+
+    def _solve(self, init: FitState, fd: FrameData) -> FitState:
+        c = self.cfg
+        if c.iters <= 0:
+            return init
+        if c.solver == "lm":
+            return self.refiner.solve_lm(init, fd, iters=c.iters)[0]
+        return self.refiner.solve_adam(init, fd, iters=c.iters, lr=c.lr)[0]
+
+    def _pose(self, kp: Keypoints3D, st: FitState, tracking: str, timings: dict) -> BodyPose:
+        fk = self.kama.kin.forward(st.theta, self.kama.kin.shape(st.betas))
+        betas = np.zeros(N_BETAS)
+        nb = min(N_BETAS, st.betas.size)
+        betas[:nb] = st.betas[:nb]
+        return BodyPose(
+            timestamp_ns=kp.timestamp_ns,
+            pose_aa=st.theta,
+            betas=betas,
+            trans_m=st.trans,
+            scale=st.scale,
+            joints_m=st.scale * fk.g + st.trans,
+            keypoints_m=st.scale * fk.kp + st.trans,
+            tracking=tracking,
+            frame=kp.frame,
+            seq=kp.seq,
+            timings_ms=timings,
+        )
+
+    def fit(self, kp: Keypoints3D, cameras: dict | None = None) -> BodyPose:
+        """Fit one frame of keypoints; returns the frame's BodyPose (always finite)."""
+        t0 = time.perf_counter()
+        X, conf = sanitize(kp.xyz_m, kp.conf, self.cfg.min_conf)
+        if np.count_nonzero(conf) < MIN_KEYPOINTS:
+            self._lost = True
+            st = self._prev or FitState(
+                np.zeros((N_JOINTS, 3)), self._betas.copy(), 1.0, np.zeros(3)
+            )
+            return self._pose(kp, st, "lost", {"fit": (time.perf_counter() - t0) * 1e3})
+        views = views_for(kp, cameras)
+        timings: dict = {}
+        tracking = "tracking"
+        warm = self._prev is not None and not self._lost
+        if warm:
+            init = self._prev
+            fd = FrameData(X, conf, views, theta_prev=self._prev.theta)
+        else:
+            tracking = "reacquired" if self._lost else "tracking"
+            init = self._kama(X, conf, timings)
+            fd = FrameData(X, conf, views)
+        t1 = time.perf_counter()
+        st = self._solve(init, fd)
+        if warm and self._rms(st, X, conf) > REINIT_RMS_M:
+            st = self._solve(self._kama(X, conf, timings), FrameData(X, conf, views))
+        timings["refine"] = (time.perf_counter() - t1) * 1e3
+        if not (
+            np.isfinite(st.theta).all() and np.isfinite(st.trans).all() and np.isfinite(st.scale)
+        ):
+            log.warning("refinement diverged (non-finite); using KAMA's solution")
+            st = self._kama(X, conf, timings)
+        self._prev = st
+        self._lost = False
+        self._betas = st.betas
+        timings["fit"] = (time.perf_counter() - t0) * 1e3
+        return self._pose(kp, st, tracking, timings)
+
+    def _kama(self, X, conf, timings) -> FitState:
+        t = time.perf_counter()
+        r = self.kama(X, conf, betas=self._betas)
+        timings["kama"] = timings.get("kama", 0.0) + (time.perf_counter() - t) * 1e3
+        return FitState(r.pose_aa, self._betas.copy(), r.scale, r.trans)
+
+    def _rms(self, st: FitState, X, conf) -> float:
+        kp = self.kama.kin.forward(st.theta, self.kama.kin.shape(st.betas)).kp * st.scale + st.trans
+        w = conf / conf.sum()
+        return float(np.sqrt(w @ ((kp - X) ** 2).sum(-1)))

@@ -1,0 +1,99 @@
+"""``mocapd fit``: npz in, npz out; 2D with intrinsics; NaN/inf refused with a clear message."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.cli import main
+from mocapd.fitting.body_model import save_body_model
+from mocapd.fitting.prior import sample_limited_poses
+from mocapd.fitting.toy_body import make_toy_body
+
+
+@pytest.fixture(scope="module")
+def body_file(tmp_path_factory):
+    p = tmp_path_factory.mktemp("body") / "toy.npz"
+    save_body_model(make_toy_body(), p, dtype=np.float64)
+    return p
+
+
+def _seq(T=6):
+    body = make_toy_body()
+    rng = np.random.default_rng(0)
+    a, b = sample_limited_poses(2, rng, frac=0.4, twist=False)
+    w = np.linspace(0, 1, T)[:, None, None] * 0.3  # a smooth motion
+    th = a * (1 - w) + b * w
+    th[:, 0] = [np.pi, 0.3, 0.0]  # camera space: y down, the person upright
+    trans = np.array([0.0, 0.2, 3.0]) + np.linspace(0, 0.1, T)[:, None]
+    return body, th, trans, body.keypoints(th.reshape(T, 72), None, trans)
+
+
+def test_fit_round_trip(tmp_path, body_file, capsys):
+    body, th, trans, kp = _seq()
+    conf = np.ones((6, 26))
+    conf[2, 9] = 0.0
+    kp[2, 9] = 0.0  # missing: marked by conf
+    inp, out = tmp_path / "in.npz", tmp_path / "out.npz"
+    np.savez(inp, kp3d=kp, conf=conf)
+    rc = main(["fit", str(inp), "--out", str(out), "--body", str(body_file), "--iters", "10"])
+    assert rc == 0
+    assert "fitted 6 frames" in capsys.readouterr().out
+    with np.load(out) as z:
+        assert z["poses"].shape == (6, 72) and z["betas"].shape == (10,)
+        assert z["trans"].shape == (6, 3) and z["scale"].shape == (6,)
+        fit = z["kp3d_fit"]
+        # OUT reproduces itself through the body model
+        again = body.keypoints(z["poses"], z["betas"], z["trans"], z["scale"])
+        np.testing.assert_allclose(fit, again, atol=1e-9)
+    ok = conf > 0
+    assert np.linalg.norm(fit - kp, axis=-1)[ok].mean() < 0.005
+
+
+def test_fit_with_kp2d_and_intrinsics(tmp_path, body_file):
+    body, th, trans, kp = _seq(3)
+    K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
+    h = kp @ K.T
+    kp2d = h[..., :2] / h[..., 2:]
+    inp, out = tmp_path / "in.npz", tmp_path / "out.npz"
+    np.savez(inp, kp3d=kp + [0.0, 0.0, 0.04], kp2d=kp2d, K=K)  # depth biased, 2D exact
+    assert (
+        main(["fit", str(inp), "--out", str(out), "--body", str(body_file), "--iters", "10"]) == 0
+    )
+    with np.load(out) as z:
+        h2 = z["kp3d_fit"] @ K.T
+        err_px = np.linalg.norm(h2[..., :2] / h2[..., 2:] - kp2d, axis=-1).mean()
+    assert err_px < 2.0
+
+
+@pytest.mark.parametrize(
+    "name,bad", [("kp3d", np.nan), ("kp3d", np.inf), ("conf", np.nan), ("kp2d", np.inf)]
+)
+def test_nan_or_inf_refused(tmp_path, body_file, capsys, name, bad):
+    _, _, _, kp = _seq(4)
+    arrs = {"kp3d": kp, "conf": np.ones((4, 26)), "kp2d": np.zeros((4, 26, 2)), "K": np.eye(3)}
+    arrs[name][(3, 5) if name != "kp3d" else (3, 5, 1)] = bad
+    inp = tmp_path / "in.npz"
+    np.savez(inp, **arrs)
+    rc = main(["fit", str(inp), "--out", str(tmp_path / "o.npz"), "--body", str(body_file)])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert f"{name} holds NaN or inf" in err and "frame 3" in err
+    assert not (tmp_path / "o.npz").exists()
+
+
+def test_bad_shapes_and_missing_arrays(tmp_path, body_file, capsys):
+    inp = tmp_path / "in.npz"
+    np.savez(inp, kp3d=np.zeros((4, 17, 3)))
+    assert main(["fit", str(inp), "--out", str(tmp_path / "o.npz"), "--body", str(body_file)]) == 2
+    assert "kp3d must be (T,26,3)" in capsys.readouterr().err
+    np.savez(inp, points=np.zeros((4, 26, 3)))
+    assert main(["fit", str(inp), "--out", str(tmp_path / "o.npz"), "--body", str(body_file)]) == 2
+    assert "no 'kp3d'" in capsys.readouterr().err
+
+
+def test_help(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["fit", "--help"])
+    assert e.value.code == 0
+    assert "--iters" in capsys.readouterr().out

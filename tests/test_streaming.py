@@ -1,0 +1,118 @@
+"""StreamingFitter: warm start, temporal term, tracking states, 2D views, reset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.daemon.config import FittingConfig
+from mocapd.fitting.prior import sample_limited_poses
+from mocapd.fitting.rotations import rotvec_to_rotmat
+from mocapd.fitting.streaming import StreamingFitter, views_for
+from mocapd.fitting.toy_body import make_toy_body
+from mocapd.fitting.types import BodyPose, Keypoints3D
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return make_toy_body()
+
+
+def _motion(T, seed=0):
+    """A smooth motion: interpolation between two limited poses, turning root."""
+    rng = np.random.default_rng(seed)
+    a, b = sample_limited_poses(2, rng, frac=0.5, twist=False)
+    w = 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, T))
+    th = a[None] * (1 - w[:, None, None]) + b[None] * w[:, None, None]
+    th[:, 0] = np.stack([np.full(T, np.pi), np.linspace(0, 0.6, T), np.zeros(T)], -1)
+    trans = np.stack([np.linspace(-0.2, 0.2, T), np.full(T, 0.9), np.full(T, 3.5)], -1)
+    return th, trans
+
+
+def _kp(toy, th, trans, t, conf=None, frame="camera:cam0", **kw):
+    xyz = toy.keypoints(th, None, trans, 1.0)[0]
+    return Keypoints3D(timestamp_ns=t, xyz_m=xyz, conf=np.ones(26) if conf is None else conf,
+                       frame=frame, seq=t, **kw)  # fmt: skip
+
+
+@pytest.mark.parametrize("solver", ["lm", "adam"])
+def test_tracks_a_smooth_motion(toy, solver):
+    th, trans = _motion(20)
+    f = StreamingFitter(toy, FittingConfig(iters=5, solver=solver))
+    errs = []
+    for t in range(20):
+        kp = _kp(toy, th[t], trans[t], t)
+        pose = f.fit(kp)
+        assert isinstance(pose, BodyPose) and pose.is_finite()
+        assert pose.tracking == "tracking" and pose.seq == t and pose.frame == "camera:cam0"
+        errs.append(np.linalg.norm(pose.keypoints_m - kp.xyz_m, axis=1).mean())
+        # the pose's joints/keypoints are the body model's, placed
+        ref = toy.keypoints(pose.pose_aa, pose.betas, pose.trans_m, pose.scale)[0]
+        np.testing.assert_allclose(pose.keypoints_m, ref, atol=1e-9)
+    # Adam's normalised steps need many iterations (bench/fitting.py); 5 per frame only hold
+    limit = 0.004 if solver == "lm" else 0.04
+    assert np.mean(errs[5:]) < limit, errs
+
+
+def test_lost_hold_and_reacquire(toy):
+    th, trans = _motion(6, seed=1)
+    f = StreamingFitter(toy, FittingConfig(iters=3, solver="lm"))
+    p0 = f.fit(_kp(toy, th[0], trans[0], 0))
+    p1 = f.fit(_kp(toy, th[1], trans[1], 1))
+    gone = _kp(toy, th[2], trans[2], 2, conf=np.zeros(26))
+    lost = f.fit(gone)
+    assert lost.tracking == "lost"
+    np.testing.assert_array_equal(lost.pose_aa, p1.pose_aa)  # held
+    back = f.fit(_kp(toy, th[3], trans[3], 3))
+    assert back.tracking == "reacquired" and p0.tracking == "tracking"
+    assert (
+        np.linalg.norm(back.keypoints_m - toy.keypoints(th[3], None, trans[3])[0], axis=1).mean()
+        < 0.02
+    )
+    # nothing seen before the first good frame: rest pose, lost, finite
+    f.reset()
+    first = f.fit(gone)
+    assert first.tracking == "lost" and first.is_finite()
+    np.testing.assert_array_equal(first.pose_aa, 0.0)
+
+
+def test_nan_and_low_confidence_keypoints(toy):
+    th, trans = _motion(3, seed=2)
+    f = StreamingFitter(toy, FittingConfig(iters=5, solver="lm", min_conf=0.3))
+    xyz = toy.keypoints(th[0], None, trans[0])[0]
+    bad = xyz.copy()
+    bad[[0, 9]] = np.nan
+    conf = np.ones(26)
+    conf[[3, 4]] = 0.1  # below min_conf: ignored
+    bad[[3, 4]] += 5.0
+    pose = f.fit(Keypoints3D(timestamp_ns=0, xyz_m=bad, conf=conf, frame="world"))
+    assert pose.is_finite()
+    keep = np.ones(26, bool)
+    keep[[0, 9, 3, 4]] = False
+    assert np.linalg.norm(pose.keypoints_m[keep] - xyz[keep], axis=1).mean() < 0.01
+
+
+def test_l2d_with_cameras_in_world_frame(toy):
+    """Multi-view world-frame keypoints with per-view 2D: the views are used (a 3D offset
+    that the 2D keypoints contradict is pulled back) and views_for builds their extrinsics."""
+    th, trans = _motion(2, seed=3)
+    xyz = toy.keypoints(th[0], None, trans[0])[0]
+    cams = {}
+    for i, (rv, tv) in enumerate([([0, 0, 0], [0, -0.9, 0]), ([0, 0.8, 0], [-2.5, -0.9, 1.2])]):
+        R = rotvec_to_rotmat(np.array(rv, float))
+        cams[f"c{i}"] = CameraModel(f"c{i}", K=[[800, 0, 640], [0, 800, 360], [0, 0, 1]],
+                                    dist=[0.05, -0.01, 0, 0, 0], size_wh=(1280, 720), R=R, t=tv)  # fmt: skip
+    uv = np.stack([c.project(xyz) for c in cams.values()])
+    kp = Keypoints3D(timestamp_ns=0, xyz_m=xyz + [0.0, 0.0, 0.05], conf=np.ones(26), frame="world",
+                     cameras=("c0", "c1"), uv_px=uv, uv_conf=np.ones((2, 26)))  # fmt: skip
+    vs = views_for(kp, cams)
+    assert len(vs) == 2
+    Xc = xyz @ vs[1].R.T + vs[1].t
+    u = (Xc @ vs[1].K.T)[:, :2] / (Xc @ vs[1].K.T)[:, 2:]
+    np.testing.assert_allclose(u, vs[1].uv, atol=1e-3)  # undistorted pixels match the pinhole
+    cfg3d = FittingConfig(iters=10, solver="lm", w_2d=0.0)
+    cfg2d = FittingConfig(iters=10, solver="lm", w_2d=1.0)
+    e3 = np.abs(StreamingFitter(toy, cfg3d).fit(kp, cams).keypoints_m - xyz).mean()
+    e2 = np.abs(StreamingFitter(toy, cfg2d).fit(kp, cams).keypoints_m - xyz).mean()
+    assert e2 < 0.5 * e3
