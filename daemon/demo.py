@@ -30,7 +30,7 @@ from mocapd.fitting.types import HALPE_BONES
 log = logging.getLogger("mocapd.demo")
 
 VMC_PORT = 39539
-WS_PORT = 8765
+WS_PORT = 8479
 
 # (what, module, attribute) the demo needs
 NEEDS = [
