@@ -236,8 +236,8 @@ def bundle_adjust(board: Board, cams: Mapping[str, CameraModel],
     x0 = np.concatenate([np.concatenate([pose6(T_cw[n]) for n in names]),
                          np.concatenate([pose6(T_wb[f]) for f in frames]) if F else np.zeros(0)])
     if refine_intrinsics:
-        intr0 = np.concatenate([[K0[i, 0, 0], K0[i, 1, 1], K0[i, 0, 2], K0[i, 1, 2], *D0[i, :4]] for i in range(C)])
-        x0 = np.r_[x0, intr0]
+        # intrinsics as dimensionless offsets (focal-relative) so every parameter is O(1e-3..1)
+        x0 = np.r_[x0, np.zeros(C * n_int)]
 
     def unpack(x):
         cp = x[: 6 * C].reshape(C, 6)
@@ -245,8 +245,12 @@ def bundle_adjust(board: Board, cams: Mapping[str, CameraModel],
         K, D = K0.copy(), D0.copy()
         if refine_intrinsics:
             ip = x[6 * C + 6 * F:].reshape(C, n_int)
-            K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = ip[:, 0], ip[:, 1], ip[:, 2], ip[:, 3]
-            D[:, :4] = ip[:, 4:8]
+            f0 = K0[:, 0, 0]
+            K[:, 0, 0] = K0[:, 0, 0] * (1 + ip[:, 0])
+            K[:, 1, 1] = K0[:, 1, 1] * (1 + ip[:, 1])
+            K[:, 0, 2] = K0[:, 0, 2] + f0 * ip[:, 2]
+            K[:, 1, 2] = K0[:, 1, 2] + f0 * ip[:, 3]
+            D[:, :4] = D0[:, :4] + ip[:, 4:8]
         return cp, fp, K, D
 
     def residual(x):
@@ -284,7 +288,7 @@ def bundle_adjust(board: Board, cams: Mapping[str, CameraModel],
             return residual(x)[rows2]
 
         res = least_squares(fun, x0, jac_sparsity=A[rows2], method="trf", loss=loss, f_scale=f_scale_px,
-                            x_scale="jac", max_nfev=max_nfev)
+                            x_scale="jac", max_nfev=max_nfev, ftol=1e-6, xtol=1e-8, tr_options={"atol": 1e-12, "btol": 1e-12, "maxiter": 5000})
         x0 = res.x
         e = np.linalg.norm(residual(x0).reshape(M, 2), axis=1)
         rms = float(np.sqrt(np.mean(e[keep] ** 2)))

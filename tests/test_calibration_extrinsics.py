@@ -1,0 +1,125 @@
+"""Extrinsics: PnP chaining + bundle adjustment on synthetic multi-camera board views."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.calibration.extrinsics import _T, _inv, calibrate_extrinsics, rotvec_to_rotmat
+from mocapd.calibration.formats import load_calibration, save_calibration
+from mocapd.calibration.intrinsics import Board, BoardDetection, CalibrationError
+
+BASE = CameraModel("x", [[900.0, 0, 640], [0, 900, 360], [0, 0, 1]], [-0.1, 0.05, 0.001, -0.001, 0], (1280, 720))
+
+
+def ring(n=4, radius=3.0):
+    return {f"c{i}": CameraModel(f"c{i}", BASE.K, BASE.dist, BASE.size_wh).look_at(
+        [radius * np.cos(a), 1.8, radius * np.sin(a)], [0, 1, 0])
+        for i, a in enumerate(np.linspace(0, 2 * np.pi, n, endpoint=False) + 0.3)}
+
+
+def synthetic_views(cams, board, n_frames=30, noise_px=0.3, seed=1):
+    rng = np.random.default_rng(seed)
+    obj = board.object_points()
+    dets = {n: {} for n in cams}
+    for f in range(n_frames):
+        R = rotvec_to_rotmat(rng.normal(0, 1.2, 3))
+        t = rng.uniform([-0.5, 0.6, -0.5], [0.5, 1.4, 0.5]) - R @ obj.mean(0)
+        Xw = obj @ R.T + t
+        for n, c in cams.items():
+            view = Xw.mean(0) - c.center_world
+            if R[:, 2] @ view > -0.3 * np.linalg.norm(view):
+                continue  # the board's front must face the camera
+            uv = c.project(Xw)
+            ok = (uv[:, 0] > 0) & (uv[:, 0] < 1280) & (uv[:, 1] > 0) & (uv[:, 1] < 720)
+            if ok.sum() >= 8:
+                dets[n][f] = BoardDetection(f"{n}#{f}", c.size_wh, np.flatnonzero(ok),
+                                            uv[ok] + rng.normal(0, noise_px, (ok.sum(), 2)))
+    return dets
+
+
+def relative_errors(truth, est, ref="c0"):
+    """(mm, deg) of every camera's pose relative to ``ref`` (gauge-free)."""
+    out = {}
+    Tr, Er = _T(truth[ref].R, truth[ref].t), _T(est[ref].R, est[ref].t)
+    for n in truth:
+        Tg = _T(truth[n].R, truth[n].t) @ _inv(Tr)
+        Te = _T(est[n].R, est[n].t) @ _inv(Er)
+        d = _inv(Te) @ Tg
+        ang = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+        out[n] = (1000 * np.linalg.norm(_inv(Te)[:3, 3] - _inv(Tg)[:3, 3]), ang)
+    return out
+
+
+def test_bundle_adjustment_recovers_poses_with_outlier_corners():
+    cams = ring()
+    board = Board("charuco", (6, 4), 0.08)
+    dets = synthetic_views(cams, board)
+    some = next(iter(dets["c1"].values()))
+    some.uv[:3] += 40.0  # three gross outliers
+    intr = {n: CameraModel(n, c.K, c.dist, c.size_wh) for n, c in cams.items()}
+    res = calibrate_extrinsics(board, intr, dets)
+    assert res.success and res.rms_px < 0.6 and res.initial_rms_px > res.rms_px
+    for n, (mm, deg) in relative_errors(cams, res.cameras).items():
+        assert mm < 10 and deg < 0.2, (n, mm, deg)
+    assert "RMS" in res.summary() and set(res.per_camera_rms) == set(cams)
+    # the reference board pose is the world: it is the identity
+    np.testing.assert_allclose(res.board_poses[res.reference_frame], np.eye(4))
+
+
+def test_bundle_adjustment_refines_intrinsics():
+    cams = ring(3)
+    board = Board("charuco", (6, 4), 0.08)
+    dets = synthetic_views(cams, board, n_frames=32, seed=2)
+    K_bad = BASE.K.copy()
+    K_bad[0, 0] *= 1.03
+    K_bad[1, 1] *= 0.98
+    intr = {n: CameraModel(n, K_bad, c.dist, c.size_wh) for n, c in cams.items()}
+    fixed = calibrate_extrinsics(board, intr, dets)
+    free = calibrate_extrinsics(board, intr, dets, refine_intrinsics=True)
+    assert free.rms_px < 0.5 and free.rms_px < 0.9 * fixed.rms_px
+    # started 3 % and 2 % off; a camera with few, distant views stays less certain
+    err = np.array([[abs(c.K[0, 0] / 900 - 1), abs(c.K[1, 1] / 900 - 1)] for c in free.cameras.values()])
+    assert err.mean() < 0.01 and err.max() < 0.02, err
+
+
+def test_disconnected_camera_is_an_error():
+    cams = ring(3)
+    board = Board("charuco", (6, 4), 0.08)
+    dets = synthetic_views(cams, board, n_frames=12, seed=3)
+    dets["c2"] = {1000 + k: d for k, d in dets["c2"].items()}  # frames nobody else saw
+    with pytest.raises(CalibrationError, match="c2"):
+        calibrate_extrinsics(board, {n: CameraModel(n, c.K, c.dist, c.size_wh) for n, c in cams.items()}, dets)
+
+
+def test_cli_extrinsics_on_rendered_images(tmp_path):
+    """Three cameras in an arc see a ChArUco board in 6 poses; the CLI writes their poses."""
+    from mocapd.daemon.cli import main
+
+    K = np.array([[600.0, 0, 319.5], [0, 600, 239.5], [0, 0, 1]])
+    cams = {f"c{i}": CameraModel(f"c{i}", K, np.zeros(5), (640, 480)).look_at(
+        [1.2 * np.sin(a), 0.0, -1.2 * np.cos(a)], [0, 0, 0]) for i, a in enumerate(np.radians([-35, 0, 35]))}
+    board = Board("charuco", (6, 4), 0.05)
+    rng = np.random.default_rng(5)
+    centre = board.object_points().mean(0)
+    args = []
+    for n in cams:
+        (tmp_path / n).mkdir()
+        args += ["--camera", n, str(tmp_path / n)]
+    for f in range(6):
+        R_wb = rotvec_to_rotmat(np.r_[rng.normal(0, 0.25, 2), rng.normal(0, 0.3)])
+        t_wb = rng.normal(0, 0.05, 3) - R_wb @ centre
+        for n, c in cams.items():
+            R, t = c.R @ R_wb, c.R @ t_wb + c.t
+            cv2.imwrite(str(tmp_path / n / f"{f:02d}.png"), board.render_view(c, R, t, px_per_square=60))
+    intr = tmp_path / "intr.toml"
+    save_calibration({n: CameraModel(n, c.K, c.dist, c.size_wh) for n, c in cams.items()}, intr)
+    out = tmp_path / "rig.toml"
+    rc = main(["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", "charuco",
+               "--corners", "6x4", "--square-mm", "50", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    got = load_calibration(out)
+    for n, (mm, deg) in relative_errors(cams, got).items():
+        assert mm < 15 and deg < 0.5, (n, mm, deg)

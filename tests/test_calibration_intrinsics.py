@@ -1,0 +1,114 @@
+"""Intrinsics from rendered checkerboard / ChArUco views (images, a video, the CLI)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.calibration.extrinsics import rotvec_to_rotmat
+from mocapd.calibration.formats import load_calibration, save_calibration
+from mocapd.calibration.intrinsics import (
+    Board,
+    CalibrationError,
+    calibrate_from_detections,
+    calibrate_intrinsics,
+    detect_board,
+)
+
+TRUE = CameraModel("true", [[700.0, 0, 395.0], [0, 703.0, 304.0], [0, 0, 1]], np.zeros(5), (800, 600))
+
+
+def board_poses(board: Board, n: int, seed: int = 0, dist_m: float = 0.9):
+    rng = np.random.default_rng(seed)
+    centre = board.object_points().mean(0)
+    for _ in range(n):
+        R = rotvec_to_rotmat(np.r_[rng.normal(0, 0.45, 2), rng.normal(0, 0.4)])
+        t = np.array([0, 0, dist_m]) + rng.normal(0, [0.08, 0.06, 0.1]) - R @ centre
+        yield R, t
+
+
+def rendered_views(board: Board, n: int, seed: int = 0, cam: CameraModel = TRUE):
+    return [board.render_view(cam, R, t) for R, t in board_poses(board, n, seed)]
+
+
+@pytest.mark.parametrize("kind", ["charuco", "checkerboard"])
+def test_rendered_board_gives_true_focal_length(kind, tmp_path):
+    board = Board(kind, (7, 5), 0.04)
+    imgs = rendered_views(board, 10, seed=1)
+    dets = [d for i, im in enumerate(imgs) if (d := detect_board(board, im, f"v{i}")) is not None]
+    assert len(dets) >= 8
+    res = calibrate_from_detections(board, dets, name="c")
+    K = res.camera.K
+    assert abs(K[0, 0] / 700 - 1) < 0.01 and abs(K[1, 1] / 703 - 1) < 0.01, K
+    assert abs(K[0, 2] - 395) < 8 and abs(K[1, 2] - 304) < 8
+    assert res.rms_px < 0.6 and all(e < 1.0 for _, e in res.per_view)
+    # the detections themselves sit where the true camera projects the corners
+    R, t = next(board_poses(board, 1, seed=1))
+    d0 = detect_board(board, imgs[0])
+    proj = TRUE.project(board.object_points()[d0.ids] @ R.T + t)
+    assert np.abs(proj - d0.uv).max() < 1.0
+
+
+def test_bad_view_is_rejected_and_png_written(tmp_path):
+    board = Board("charuco", (7, 5), 0.04)
+    dets = [detect_board(board, im, f"v{i}") for i, im in enumerate(rendered_views(board, 9, seed=2))]
+    dets = [d for d in dets if d is not None]
+    bad = dets[3]
+    bad.uv = np.roll(bad.uv, 1, axis=0)  # corners off by one: a mis-detected board
+    res = calibrate_from_detections(board, dets, name="c")
+    assert bad.source in [s for s, _ in res.rejected]
+    assert bad.source not in [s for s, _ in res.per_view]
+    assert abs(res.camera.K[0, 0] / 700 - 1) < 0.01
+    from mocapd.calibration.intrinsics import save_detections_png
+
+    png = save_detections_png(board, res, tmp_path / "det.png")
+    sheet = cv2.imread(str(png))
+    assert sheet is not None and sheet.shape[0] > 100
+
+
+def test_from_video_file(tmp_path):
+    board = Board("checkerboard", (7, 5), 0.04)
+    path = tmp_path / "board.avi"
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, TRUE.size_wh)
+    if not w.isOpened():
+        pytest.skip("this OpenCV build cannot write video")
+    for im in rendered_views(board, 12, seed=3):
+        w.write(cv2.cvtColor(im, cv2.COLOR_GRAY2BGR))
+    w.release()
+    res = calibrate_intrinsics([path], board, name="vid", progress=False, every_s=0.1)
+    assert len(res.per_view) >= 8 and all("#" in s for s, _ in res.per_view)
+    assert abs(res.camera.K[0, 0] / 700 - 1) < 0.01
+
+
+def test_no_board_raises(tmp_path):
+    board = Board("checkerboard", (7, 5), 0.04)
+    blank = np.full((600, 800), 128, np.uint8)
+    cv2.imwrite(str(tmp_path / "blank.png"), blank)
+    with pytest.raises(CalibrationError, match="not found"):
+        calibrate_intrinsics([tmp_path], board, progress=False)
+    with pytest.raises(ValueError):
+        Board.parse("checkerboard", "4by7", 60)
+
+
+def test_cli_intrinsics_merges_into_existing_file(tmp_path, capsys):
+    from mocapd.daemon.cli import main
+
+    board = Board("charuco", (7, 5), 0.04)
+    d = tmp_path / "cam07"
+    d.mkdir()
+    for i, im in enumerate(rendered_views(board, 8, seed=4)):
+        cv2.imwrite(str(d / f"{i:02d}.png"), im)
+    other = CameraModel.from_fov("other", (640, 480), 60).look_at([1, 1, 1], [0, 0, 0])
+    out = tmp_path / "calib.toml"
+    save_calibration({"other": other}, out)
+    rc = main(["calibrate", "intrinsics", str(d), "--board", "charuco", "--corners", "7x5", "--square-mm", "40",
+               "--out", str(out), "--no-progress"])
+    assert rc == 0
+    cams = load_calibration(out)
+    assert set(cams) == {"other", "cam07"}
+    np.testing.assert_allclose(cams["other"].R, other.R, atol=1e-12)
+    assert abs(cams["cam07"].K[0, 0] / 700 - 1) < 0.01
+    assert (tmp_path / "calib_cam07_detections.png").exists()
+    assert "RMS" in capsys.readouterr().out
