@@ -255,7 +255,10 @@ class HardwareSink(Sink):
     def _connect(self, now: float) -> None:
         try:
             self.driver.open()
-            self.driver.enable()
+            if self.latch.tripped:  # never power actuators up under a latched e-stop
+                self.driver.safe_off()
+            else:
+                self.driver.enable()
         except (DeviceError, OSError) as e:
             self._error(e)
             self.driver.close()
@@ -267,7 +270,7 @@ class HardwareSink(Sink):
             log.info("output %s: reconnected", self.name)
         self.connected, self._backoff = True, 0.1
         self.reconnects += 1
-        self._off_applied = False
+        self._off_applied = self.latch.tripped
         # the device may have power-cycled: start again from neutral with the ramp
         self.safety.reset(now)
 

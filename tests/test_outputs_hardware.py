@@ -422,3 +422,18 @@ def test_threaded_sink_ticks_without_poses_so_the_watchdog_acts():
         assert 50 <= st_["rate_hz"] <= 130
     finally:
         s.stop(0.2)
+
+
+def test_reconnect_under_estop_keeps_torque_off():
+    s = hw_sink("dynamixel", 2, baudrate=1_000_000)
+    s.latch.trip("test")
+    s._tick(0.0)  # connects while the e-stop is latched
+    pkts = split_dxl(drain(s))
+    assert len(pkts) == 1 and list(pkts[0][2][4:]) == [1, 0, 2, 0]  # torque disable, never enable
+    s._tick(0.01)
+    assert drain(s) == b""
+    s.latch.clear()
+    s._tick(0.02)
+    pkts = split_dxl(drain(s))
+    assert list(pkts[0][2][4:]) == [1, 1, 2, 1] and pkts[1][2][:2] == bytes([116, 0])  # enable, then goals
+    s.driver.close()
