@@ -1,0 +1,99 @@
+"""Calibration on the Pose2Sim demo rig: Qualisys import, conventions, checkerboard intrinsics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mocapd.calibration.formats import import_qca, load_calibration, read_calibration, save_calibration, to_y_up
+from mocapd.calibration.intrinsics import Board, calibrate_intrinsics
+
+pytestmark = pytest.mark.realdata
+
+
+@pytest.fixture(scope="module")
+def qca(pose2sim_demo):
+    return pose2sim_demo / "calibration" / "Calib.qca.txt"
+
+
+def test_qca_units_and_distortion_are_read_as_stored(qca):
+    cams = import_qca(qca)
+    assert list(cams) == ["cam01", "cam02", "cam03", "cam04"]
+    c = cams["cam01"]
+    assert c.size_wh == (1088, 1920)  # portrait sensor: fov_video 0..1087 x 0..1919
+    np.testing.assert_allclose(c.K[0, 0], 107599.671875 / 64)
+    np.testing.assert_allclose(c.K[1, 2], 60680.792969 / 64)
+    # distortion unscaled (Pose2Sim's converter divides by 64; the checkerboards disagree, below)
+    np.testing.assert_allclose(c.dist, [-0.046183, 0.139983, 0.000608, 0.00069, 0.0])
+    np.testing.assert_allclose(c.center_world, [1.4602323709212087, -1.9091590482454608, 1.8965058524092062])
+
+
+def test_qca_rig_geometry_is_sensible(qca):
+    """z-up world in metres; four cameras around the treadmill, ~1.9 m high, looking at it."""
+    cams = import_qca(qca)
+    az = []
+    for c in cams.values():
+        C = c.center_world
+        assert 1.5 < C[2] < 2.3 and 2.0 < np.linalg.norm(C[:2]) < 4.5
+        az.append(np.degrees(np.arctan2(C[1], C[0])))
+        # the origin (on the floor) and a point 1 m above it are in the image, the upper one higher up
+        lo, hi = c.project(np.zeros(3)), c.project(np.array([0, 0, 1.0]))
+        w, h = c.size_wh
+        assert 0 <= lo[0] < w and 0 <= lo[1] < h and 0 <= hi[0] < w and 0 <= hi[1] < h
+        assert hi[1] < lo[1] - 300  # image y points down, world z up
+        assert c.world_to_cam(np.zeros(3))[2] > 2.0  # in front of the camera
+        # the optical axis points down a little, towards the middle
+        view = c.R[2]
+        assert view[2] < -0.2 and view[:2] @ -C[:2] > 0.8 * np.linalg.norm(C[:2]) * np.linalg.norm(view[:2])
+    gaps = np.diff(np.sort(np.r_[az, az[np.argmin(az)] + 360]))
+    assert len(az) == 4 and gaps.max() < 150  # they surround the person
+    # y-up variant: heights move to y, projections unchanged
+    up = to_y_up(cams)
+    for n in cams:
+        assert abs(up[n].center_world[1] - cams[n].center_world[2]) < 1e-12
+        np.testing.assert_allclose(up[n].project(np.array([0.3, 1.0, -0.2])), cams[n].project(np.array([0.3, 0.2, 1.0])))
+
+
+def test_qca_to_toml_round_trip(qca, tmp_path):
+    cams = load_calibration(qca)
+    p = save_calibration(cams, tmp_path / "calib.toml", {"source": "qualisys"})
+    back, meta = read_calibration(p)
+    assert list(back) == list(cams) and meta["source"] == "qualisys"
+    for n in cams:
+        for k in ("K", "dist", "R", "t"):
+            np.testing.assert_allclose(getattr(back[n], k), getattr(cams[n], k), atol=1e-12)
+        assert back[n].size_wh == cams[n].size_wh
+
+
+@pytest.mark.slow
+def test_checkerboards_match_qualisys_focal_lengths(pose2sim_demo, qca, tmp_path):
+    ref = import_qca(qca)
+    board = Board.parse("checkerboard", "4x7", 60)
+    k1 = []
+    for n, r in ref.items():
+        res = calibrate_intrinsics([pose2sim_demo / "calibration" / "intrinsics" / f"int_{n}_img"], board, name=n,
+                                   progress=False, png=tmp_path / f"{n}.png")
+        K = res.camera.K
+        rel = (K[0, 0] / r.K[0, 0] - 1, K[1, 1] / r.K[1, 1] - 1)
+        assert max(abs(v) for v in rel) < 0.01, (n, rel)
+        assert res.camera.size_wh == r.size_wh
+        assert res.rms_px < 0.5 and len(res.per_view) >= 4
+        assert (tmp_path / f"{n}.png").stat().st_size > 10_000
+        k1.append(res.camera.dist[0])
+    # the file's k1 (≈ -0.047) is the unscaled coefficient: the boards give ≈ -0.05, not -0.047/64
+    assert abs(np.median(k1) - np.median([c.dist[0] for c in ref.values()])) < 0.01
+
+
+def test_cli_import_show(qca, tmp_path, capsys):
+    from mocapd.daemon.cli import main
+
+    out = tmp_path / "rig.toml"
+    assert main(["calibrate", "import-qca", str(qca), "--out", str(out)]) == 0
+    assert main(["calibrate", "show", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "cam04" in text and "baseline cam01-cam02" in text and "world_up = z" in text
+    assert main(["calibrate", "show", str(qca), "--json"]) == 0
+    import json
+
+    d = json.loads(capsys.readouterr().out)
+    assert abs(d["cameras"]["cam01"]["fx"] - 1681.24) < 0.01
