@@ -304,3 +304,48 @@ def test_websocket_port_in_use_is_retried_not_fatal():
     finally:
         blocker.close()
         s.stop(1.0)
+
+
+@pytest.fixture(scope="module")
+def body():
+    """The shipped open body model when built, else the procedural toy body (same SMPL layout)."""
+    from mocapd.daemon.errors import ModelError
+    from mocapd.fitting import load_body_model
+
+    try:
+        return load_body_model("open")
+    except ModelError:
+        from mocapd.fitting.toy_body import make_toy_body
+
+        return make_toy_body()
+
+
+def test_bvh_and_vmc_with_the_body_model(body, tmp_path):
+    from mocapd.drivers.outputs.bvh import BvhWriter
+    from mocapd.drivers.outputs.vmc import vmc_bones
+    from mocapd.fitting.types import BodyPose
+
+    rng = np.random.default_rng(11)
+    T = 5
+    aa = rng.normal(scale=0.3, size=(T, 24, 3))
+    betas = rng.normal(scale=0.5, size=10)
+    trans = rng.normal(size=(T, 3))
+    J = body.joints(aa.reshape(T, 72), betas=betas, trans=trans, scale=1.05)
+    kp = body.keypoints(aa.reshape(T, 72), betas=betas, trans=trans, scale=1.05)
+    poses = [BodyPose(timestamp_ns=k * 20_000_000, pose_aa=aa[k], betas=betas, trans_m=trans[k], scale=1.05,
+                      joints_m=J[k], keypoints_m=kp[k]) for k in range(T)]
+    w = BvhWriter(tmp_path / "b.bvh")
+    for p in poses:
+        w.write(p)
+    w.close()
+    joints, ft, rows = parse_bvh((tmp_path / "b.bvh").read_text())
+    assert ft == pytest.approx(0.02)
+    for p, row in zip(poses, rows, strict=True):
+        got = bvh_fk(joints, row)
+        for j, name in enumerate(SMPL_JOINTS):
+            np.testing.assert_allclose(got[name], p.joints_m[j], atol=2e-5)
+    rest = body.rest_joints(betas)
+    for name, pos, _q in vmc_bones(poses[0]):
+        j = UNITY[name]
+        if j:
+            np.testing.assert_allclose(pos * [-1, 1, 1], 1.05 * (rest[j] - rest[SMPL_PARENTS[j]]), atol=1e-6)
