@@ -292,6 +292,7 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
     class Pipeline:
         def __init__(self, device=None):
             self.device = device if device is not None else Device()
+            world.last_pipeline = self
             self.nodes = []
             self.running = False
             self._seq = {}

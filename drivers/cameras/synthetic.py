@@ -10,8 +10,8 @@ per body part with head-light shading) and carries exact ground truth in
 - ``pose_aa`` (24, 3), ``trans_m`` (3,), ``betas`` (10,), ``scale``;
 - ``joints_world`` (24, 3), ``keypoints_world`` (26, 3) metres (world = SMPL's, y up);
 - ``keypoints_cam`` (26, 3) metres (OpenCV camera axes), ``keypoints_uv`` (26, 2)
-  distorted pixels, ``keypoints_visible`` (26,) bool (in the image and not hidden
-  behind the body by more than 5 cm);
+  distorted pixels, ``keypoints_visible`` (26,) bool (in the image and at most
+  ``VISIBLE_MARGIN_M`` behind the rendered surface at its pixel);
 - ``mask`` (H, W) bool person mask; ``t_s`` the motion time.
 
 ``depth = true`` also fills ``Frame.depth_m`` with the rendered depth (0 = floor/background).
@@ -31,6 +31,10 @@ from mocapd.drivers.cameras.files import _TimelineSource
 from mocapd.drivers.cameras.raster import rasterize, vertex_normals
 
 log = logging.getLogger("mocapd.cameras")
+
+#: a keypoint is visible when it lies at most this far behind the rendered surface at its
+#: pixel (joints sit inside the limbs; anything farther is hidden by another body part)
+VISIBLE_MARGIN_M = 0.10
 
 # one colour per SMPL joint's body part (BGR)
 PART_COLORS = np.array([
@@ -161,7 +165,7 @@ class SyntheticCamera(_TimelineSource):
         yi = np.clip(np.round(kp_uv[:, 1]).astype(int), 0, h - 1)
         inside = (kp_uv[:, 0] >= 0) & (kp_uv[:, 0] <= w - 1) & (kp_uv[:, 1] >= 0) & (kp_uv[:, 1] <= h - 1)
         surf = depth[yi, xi]
-        visible = inside & (kp_cam[:, 2] > 0) & ((surf == 0) | (kp_cam[:, 2] <= surf + 0.05))
+        visible = inside & (kp_cam[:, 2] > 0) & ((surf == 0) | (kp_cam[:, 2] <= surf + VISIBLE_MARGIN_M))
         gt = {"pose_aa": pose, "trans_m": trans, "betas": betas, "scale": 1.0, "joints_world": j,
               "keypoints_world": kp, "keypoints_cam": kp_cam, "keypoints_uv": kp_uv,
               "keypoints_visible": visible, "mask": fid >= 0, "t_s": float(t_s), "body": body.name}

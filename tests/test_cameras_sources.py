@@ -1,0 +1,153 @@
+"""Driver specifics: the OAK pipeline (fake depthai v3), the synthetic renderer and its ground truth."""
+
+from __future__ import annotations
+
+import datetime
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.config import CameraConfig
+from mocapd.drivers.cameras import open_camera
+from mocapd.drivers.cameras.raster import rasterize
+from mocapd.drivers.cameras.synthetic import motion
+from tests.camera_fakes import FakeOakWorld, make_fake_depthai
+
+
+# ---------------------------------------------------------------------- OAK
+@pytest.fixture
+def oak(monkeypatch):
+    world = FakeOakWorld(width=160, height=120, fps=40)
+    monkeypatch.setitem(sys.modules, "depthai", make_fake_depthai(world))
+    return world
+
+
+def test_oak_pipeline_shape_calibration_depth_and_clock(oak):
+    oak.clock_offset = datetime.timedelta(seconds=250.0)       # depthai's clock is not ours
+    cfg = CameraConfig(name="oak", kind="oak", width=320, height=240, fps=40, depth=True)
+    with open_camera(cfg) as cam:
+        frames = [f for f in (cam.read(1.0) for _ in range(5)) if f is not None]
+        now = time.monotonic_ns()
+    p = oak.last_pipeline
+    colour = [n for n in p.nodes if type(n).__name__ == "Camera" and n.socket == "CAM_A"][0]
+    out = colour.outputs[0]
+    assert out.size == (320, 240) and out.type == "BGR888i" and out.fps == 40
+    assert out.queue.blocking is False and out.queue.maxSize <= 4
+    stereo = [n for n in p.nodes if type(n).__name__ == "StereoDepth"][0]
+    assert stereo.align == "CAM_A" and stereo.out_size == (320, 240)
+    assert {n.socket for n in p.nodes if type(n).__name__ == "Camera"} == {"CAM_A", "CAM_B", "CAM_C"}
+    assert len(frames) == 5
+    f = frames[-1]
+    # intrinsics from the device EEPROM, at the requested output size
+    K = f.camera_model.K
+    assert np.allclose(K[0], np.array(oak.K[0]) * 2) and np.allclose(K[1], np.array(oak.K[1]) * 2)
+    assert np.allclose(f.camera_model.dist[:5], oak.dist[:5]) and f.camera_model.size_wh == (320, 240)
+    # stereo depth aligned to colour, in metres
+    assert f.depth_m is not None and f.depth_m.shape == (240, 320)
+    assert np.allclose(f.depth_m, oak.depth_mm / 1000)
+    # device timestamps converted to the host monotonic clock (the frame was taken ~2 ms before)
+    assert 0 <= now - f.timestamp_ns < 0.3e9
+    assert f.meta["device_seq"] == 4
+
+
+def test_oak_without_depth_and_unknown_device(oak):
+    with open_camera(CameraConfig(name="o", kind="oak", width=160, height=120)) as cam:
+        f = cam.read(1.0)
+        assert f is not None and f.depth_m is None
+        assert [type(n).__name__ for n in oak.last_pipeline.nodes] == ["Camera"]
+    from mocapd.daemon.errors import DeviceNotAvailable
+
+    cam = open_camera(CameraConfig(name="o", kind="oak", device="1844301011B546F500", open_timeout_s=0.1))
+    with pytest.raises(DeviceNotAvailable, match="1844301011B546F500"):
+        cam.open()
+    cam.close()
+
+
+# ---------------------------------------------------------------- raster
+def test_rasterizer_zbuffer_and_perspective_depth():
+    # two triangles covering the same pixels; the nearer one (drawn first) must win
+    uv = np.array([[10, 10], [90, 10], [10, 90], [10, 10], [90, 10], [10, 90]], float)
+    z = np.array([2.0, 2.0, 2.0, 1.0, 1.0, 1.0])
+    faces = np.array([[3, 4, 5], [0, 1, 2]])
+    col = np.array([[0, 0, 255]] * 3 + [[0, 255, 0]] * 3, float)
+    img, depth, fid = rasterize(uv, z, faces, col, (100, 100))
+    assert (img[30, 30] == [0, 255, 0]).all() and depth[30, 30] == pytest.approx(1.0)
+    assert fid[30, 30] == 0 and fid[95, 95] == -1 and depth[95, 95] == 0
+    # a slanted triangle: depth is interpolated in 1/z (perspective-correct)
+    uv = np.array([[0, 0], [99, 0], [0, 99]], float)
+    _, depth, _ = rasterize(uv, np.array([1.0, 3.0, 1.0]), np.array([[0, 1, 2]]), np.ones((3, 3)), (100, 100))
+    w = 50 / 99
+    assert depth[0, 50] == pytest.approx(1 / ((1 - w) / 1.0 + w / 3.0), rel=1e-5)
+
+
+# ------------------------------------------------------------- synthetic
+def syn(**kw):
+    base = dict(name="s", kind="synthetic", path="toy", width=160, height=120, fps=30, realtime=False)
+    base.update(kw)
+    return CameraConfig(**base)
+
+
+def test_synthetic_ground_truth_is_consistent():
+    with open_camera(syn(depth=True, distance_m=2.2, width=320, height=240)) as cam:
+        f = [cam.read(1.0) for _ in range(4)][-1]
+    gt = f.meta["gt"]
+    cm = f.camera_model
+    assert gt["pose_aa"].shape == (24, 3) and gt["keypoints_world"].shape == (26, 3)
+    assert np.allclose(cm.project(gt["keypoints_world"]), gt["keypoints_uv"])
+    assert np.allclose(cm.world_to_cam(gt["keypoints_world"]), gt["keypoints_cam"])
+    pose, trans = motion(gt["t_s"], 0)
+    assert np.array_equal(pose, gt["pose_aa"]) and np.array_equal(trans, gt["trans_m"])
+    assert gt["t_s"] == pytest.approx(3 / 30)
+    mask = gt["mask"]
+    assert 200 < mask.sum() < 0.5 * mask.size
+    assert np.array_equal(mask, f.depth_m > 0)            # depth exactly where the body is
+    # limb and torso keypoints (5..16: shoulders to ankles) lie just under the rendered surface
+    vis = gt["keypoints_visible"]
+    limbs = np.zeros(26, bool)
+    limbs[5:17] = True
+    assert vis[limbs].sum() >= 10
+    sel = vis & limbs
+    uv = np.round(gt["keypoints_uv"][sel]).astype(int)
+    surf = f.depth_m[uv[:, 1], uv[:, 0]]
+    zk = gt["keypoints_cam"][sel, 2]
+    hit = surf > 0
+    assert hit.mean() > 0.7 and np.all(np.abs(surf[hit] - zk[hit]) < 0.16)
+
+
+def test_synthetic_occlusion_left_and_right():
+    l_hip, r_hip = 11, 12
+    kw = dict(width=320, height=240, distance_m=2.0)
+    # +x is the body's left: a camera there sees the left side, the torso hides the right
+    with open_camera(syn(orbit_deg=90, **kw)) as left, open_camera(syn(orbit_deg=-90, **kw)) as right:
+        fl, fr = left.read(1.0), right.read(1.0)
+    vl, vr = fl.meta["gt"]["keypoints_visible"], fr.meta["gt"]["keypoints_visible"]
+    assert vl[l_hip] and not vl[r_hip]
+    assert vr[r_hip] and not vr[l_hip]
+    assert np.array_equal(fl.meta["gt"]["pose_aa"], fr.meta["gt"]["pose_aa"])
+
+
+def test_synthetic_is_deterministic_and_seeded():
+    def first(seed):
+        with open_camera(syn(seed=seed)) as c:
+            return [c.read(1.0) for _ in range(3)][-1]
+
+    a, b, c = first(1), first(1), first(2)
+    assert np.array_equal(a.image_bgr, b.image_bgr)
+    assert not np.array_equal(a.meta["gt"]["pose_aa"], c.meta["gt"]["pose_aa"])
+
+
+def test_synthetic_moves():
+    with open_camera(syn()) as cam:
+        fs = [cam.read(1.0) for _ in range(15)]
+    kp = np.stack([f.meta["gt"]["keypoints_world"] for f in fs])
+    assert np.linalg.norm(kp[-1] - kp[0], axis=1).max() > 0.05   # wrists/ankles travel
+    assert np.abs(np.diff(kp, axis=0)).max() < 0.2                 # smoothly
+
+
+def test_synthetic_default_body_renders():
+    # "open" when the shipped open body is built, else the toy body (with a warning)
+    with open_camera(syn(path=None)) as cam:
+        f = cam.read(5.0)
+    assert f is not None and f.meta["gt"]["mask"].sum() > 100
