@@ -20,5 +20,6 @@ def group_move(channels: Sequence[int], pulses_us: Sequence[int], time_ms: int |
 
 
 def servos_off(channels: Sequence[int]) -> bytes:
-    """Stop the pulses of the given channels (P0 = servo off on SSC-32U firmware)."""
+    """Stop the pulses of the given channels: ``#<ch>P0`` cancels the move and releases the servo
+    (RobotShop support for the SSC-32U; also works on the SSC-32)."""
     return ("".join(f"#{int(ch)}P0" for ch in sorted(channels)) + "\r").encode("ascii")
