@@ -53,6 +53,8 @@ NEEDS_MULTIVIEW = [
 
 def add_arguments(p) -> None:
     p.add_argument("--multiview", action="store_true", help="all four views with the shipped calibration")
+    p.add_argument("--config", "-c", default=None,
+                   help="config for model, fitting and filter (default: the shipped one); outputs are the demo's")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--realtime", action="store_true",
                    help="play at the recorded 60 fps through the live, dropping pipeline (default: every frame)")
@@ -61,7 +63,7 @@ def add_arguments(p) -> None:
     p.add_argument("--no-video", action="store_true", help="skip the overlay video and contact sheet")
 
 
-def missing_parts(multiview: bool) -> list[str]:
+def missing_parts(multiview: bool, body: str = "open") -> list[str]:
     """What the demo needs and cannot import yet (``what (module: reason)``)."""
     out = []
     for what, mod, attr in NEEDS + (NEEDS_MULTIVIEW if multiview else []):
@@ -73,16 +75,16 @@ def missing_parts(multiview: bool) -> list[str]:
         try:
             from mocapd.fitting.body_model import load_body_model
 
-            load_body_model("open")
+            load_body_model(body)
         except MocapError as e:
             out.append(f"shipped body model ({e})")
     return out
 
 
-def demo_config(videos: list[Path], calib_path: Path | None, out: Path):
+def demo_config(videos: list[Path], out: Path, config: str | None = None):
     from mocapd.daemon.replay import replay_config
 
-    base = load_config(None)
+    base = load_config(config)
     d = base.model_dump(exclude={"source"})
     d["outputs"] = [
         {"kind": "vmc", "name": "vmc", "host": "127.0.0.1", "udp_port": VMC_PORT},
@@ -199,7 +201,8 @@ def render_overlay(video: Path, run, view: str, camera_model, body, out_video: P
 
 # ------------------------------------------------------------------ main
 def main(args) -> int:
-    missing = missing_parts(args.multiview)
+    body = load_config(args.config).fitting.body if args.config else "open"
+    missing = missing_parts(args.multiview, body)
     if missing:
         print("mocapd demo cannot run the full pipeline yet; these parts are not built:", file=sys.stderr)
         for m in missing:
@@ -224,7 +227,7 @@ def main(args) -> int:
     # the Qualisys world is z up; SMPL and the avatars want y up
     cams_all = to_y_up(import_qca(qca))
     used = videos if args.multiview else videos[:1]
-    cfg = demo_config(used, None, out)
+    cfg = demo_config(used, out, args.config)
     names = [c.name for c in cfg.cameras]
     ordered = list(cams_all.values())
     calib = {n: ordered[i].__class__(n, ordered[i].K, ordered[i].dist, ordered[i].size_wh, ordered[i].R, ordered[i].t)

@@ -131,7 +131,7 @@ class Trace:
     read_ns: int
     live_clock: bool
     stages_ms: dict[str, float] = field(default_factory=dict)
-    pick_ns: int = 0  # when perception took it (lossless mode measures from here)
+    pick_ns: int = 0  # when perception took it
 
     @property
     def start_ns(self) -> int:
@@ -840,6 +840,7 @@ class Pipeline:
                 continue
             if self._abort.is_set():
                 continue
+            fit_pick_ns = time.monotonic_ns()
             t0 = time.perf_counter()
             pose = None
             kp3d = item.kp3d
@@ -875,10 +876,15 @@ class Pipeline:
             e2e_ms = None
             if out is not None:
                 out = dataclasses.replace(out, timings_ms=dict(item.trace.stages_ms))
-                # lossless: a frame waits for a free slot on purpose (backpressure), so
-                # latency counts from perception's pick-up; live: from capture
-                start = item.trace.pick_ns if self.lossless else item.trace.start_ns
-                e2e = (time.monotonic_ns() - start) * 1e-9
+                if self.lossless:
+                    # frames wait for a free slot on purpose (backpressure): count the
+                    # processing path without queueing (slowest view's perception +
+                    # fusion + fit pick-up to hand-over)
+                    st = item.trace.stages_ms
+                    e2e = (time.monotonic_ns() - fit_pick_ns) * 1e-9 + (st.get("perception", 0.0)
+                                                                         + st.get("fusion", 0.0)) * 1e-3
+                else:  # live: from capture (or from the read, for files with their own time)
+                    e2e = (time.monotonic_ns() - item.trace.start_ns) * 1e-9
                 self._fanout.publish(out)
                 self.published += 1
                 self.metrics.e2e(e2e)

@@ -240,7 +240,7 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         pipe.stop(timeout=cfg.daemon.shutdown_timeout_s + (30.0 if fast else 0.0))
     wall = time.perf_counter() - t0
     return ReplayRun(results, [c.name for c in cfg.cameras], wall, pipe.stats(), pipe.metrics.summary(),
-                     getattr(pipe, "recording_file", None), {"multiview": pipe.multiview})
+                     getattr(pipe, "recording_file", None), {"multiview": pipe.multiview, "lossless": fast})
 
 
 def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
@@ -254,7 +254,10 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
     for stage in ("perception", "fusion", "fitting", "filter", "e2e"):
         s = run.summary.get(stage)
         if s and s.get("count"):
-            rows.append((f"{stage} latency", f"p50 {s['p50']:.1f} ms  p99 {s['p99']:.1f} ms  (n={s['count']})"))
+            label = f"{stage} latency"
+            if stage == "e2e":
+                label = "e2e latency" + (" (no queueing)" if run.extra.get("lossless") else "")
+            rows.append((label, f"p50 {s['p50']:.1f} ms  p99 {s['p99']:.1f} ms  (n={s['count']})"))
     drops = {k: v for k, v in run.stats.get("drops", {}).items() if v}
     if drops:
         rows.append(("drops", ", ".join(f"{k} {v}" for k, v in drops.items())))
