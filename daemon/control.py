@@ -72,17 +72,21 @@ class ControlServer:
         self._stop = threading.Event()
 
     def start(self) -> ControlServer:
-        self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-        if self.path.exists():
-            if _alive(self.path):
-                raise DeviceNotAvailable(f"{self.path}: another mocapd is already serving control here")
-            self.path.unlink()
-        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        old = os.umask(0o177)
+        """Bind and serve. Raises DeviceNotAvailable (socket in use, folder not writable, path too long)."""
         try:
-            s.bind(str(self.path))
-        finally:
-            os.umask(old)
+            self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+            if self.path.exists():
+                if _alive(self.path):
+                    raise DeviceNotAvailable(f"{self.path}: another mocapd is already serving control here")
+                self.path.unlink()
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            old = os.umask(0o177)
+            try:
+                s.bind(str(self.path))
+            finally:
+                os.umask(old)
+        except OSError as e:
+            raise DeviceNotAvailable(f"control socket {self.path}: {e}") from e
         s.listen(4)
         s.settimeout(0.25)
         self._sock = s
@@ -104,8 +108,9 @@ class ControlServer:
                 try:
                     line = _readline(conn)
                     reply = self.handle(line)
-                except (OSError, ValueError) as e:
-                    reply = {"ok": False, "error": str(e)}
+                except Exception as e:  # a bad request or a failing callback must not end the server
+                    log.warning("control socket: %s", e)
+                    reply = {"ok": False, "error": f"{type(e).__name__}: {e}"}
                 try:
                     conn.sendall((json.dumps(reply) + "\n").encode())
                 except OSError:

@@ -105,3 +105,27 @@ def test_estop_input_modes(tmp_path):
     assert not estop_input_active(str(f), "low")
     f.write_text("0\n")
     assert not estop_input_active(str(f), "high") and estop_input_active(str(f), "low")
+
+
+def test_control_survives_failing_callbacks_and_reports_bind_errors(tmp_path):
+    fan = fanout()
+
+    def broken():
+        raise AttributeError("no pipeline yet")
+
+    srv = start_control(fan, tmp_path / "c.sock", status_extra=broken)
+    try:
+        r = send_command("status", tmp_path / "c.sock")
+        assert r["ok"] is False and "no pipeline yet" in r["error"]
+        fan.sinks[0].latch.clear()
+        srv.status_extra = None
+        assert send_command("status", tmp_path / "c.sock")["ok"]  # still serving
+    finally:
+        srv.stop()
+    ro = tmp_path / "ro"
+    ro.mkdir(mode=0o500)
+    if os.geteuid() != 0:  # root may write anywhere
+        with pytest.raises(DeviceNotAvailable):
+            start_control(fan, ro / "x" / "c.sock")
+    with pytest.raises(DeviceNotAvailable):
+        start_control(fan, tmp_path / ("x" * 120) / "c.sock")  # longer than sun_path
