@@ -535,12 +535,20 @@ class Pipeline:
     def _load_calibration(self) -> dict:
         path = self.cfg.resolve_path(self.cfg.rig.calibration)
         if path is None:
+            mcaps = {c.path for c in self.cfg.cameras if c.kind == "mcap"}
+            if len(mcaps) == 1 and all(c.kind == "mcap" for c in self.cfg.cameras):
+                # replaying a recording: its own /calibration, when it has one
+                from mocapd.daemon.replay import mcap_calibration
+
+                return self._match_calibration(mcap_calibration(self.cfg.resolve_path(mcaps.pop())))
             return {}
         if self.comp.load_calibration is None:
             raise MocapError("no calibration loader available")
         return self._match_calibration(self.comp.load_calibration(path))
 
     def _match_calibration(self, cams: dict) -> dict:
+        if not cams:
+            return {}
         names = [c.name for c in self.cfg.cameras]
         missing = [n for n in names if n not in cams]
         if missing and len(cams) >= len(names):

@@ -317,3 +317,57 @@ chunk_seconds = 5.0
     frames = sum(len(v) for v in rec.frames.values())
     poses = sum(len(v) for v in rec.poses.values()) if isinstance(rec.poses, dict) else len(rec.poses)
     assert frames > 30 and poses > 30
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_mocapd_run_real_pipeline_under_a_fake_systemd(tmp_path, pose2sim_demo):
+    """The real CLI and stages on the demo clip: READY=1 after the first frame, SIGTERM → clean exit."""
+    pytest.importorskip("mocapd.fitting.streaming")
+    from mocapd.daemon.errors import MocapError
+    from mocapd.fitting.body_model import load_body_model
+
+    body = "open"
+    try:
+        load_body_model("open")
+    except MocapError:
+        from mocapd.fitting.body_model import save_body_model
+        from mocapd.fitting.toy_body import make_toy_body
+
+        body = str(save_body_model(make_toy_body(), tmp_path / "toy.npz"))
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(f"""
+[daemon]
+status_interval_s = 0.5
+[[cameras]]
+name = "cam01"
+kind = "video"
+path = "{pose2sim_demo / 'videos' / 'cam01.mp4'}"
+loop = true
+[fitting]
+body = "{body}"
+[metrics]
+port = 0
+[preview]
+enabled = false
+""")
+    sock = str(tmp_path / "notify.sock")
+    lis = NotifyListener(sock)
+    env = {**os.environ, "NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "1000000", "MOCAPD_RUNTIME_DIR": str(tmp_path)}
+    env.pop("WATCHDOG_PID", None)
+    p = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "run", "--config", str(cfg)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert wait_until(lambda: lis.has("READY=1") or p.poll() is not None, 120), "no READY=1"
+        assert p.poll() is None, p.communicate()[1][-2000:]
+        assert wait_until(lambda: lis.has("WATCHDOG=1"), 10)
+        assert wait_until(lambda: any("tracking" in ln for ln in lis.lines() if ln.startswith("STATUS=")), 20)
+        p.send_signal(signal.SIGTERM)
+        out, err = p.communicate(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        lis.close()
+    assert p.returncode == 0, err[-2000:]
+    assert lis.has("STOPPING=1")
+    assert "INFO mocapd.service: mocapd running" in err and "shutting down" in err
