@@ -42,7 +42,6 @@ import struct
 import threading
 import time
 import warnings
-import zlib
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -482,9 +481,8 @@ class _Scanner:
 
     def __iter__(self) -> Iterator[RecordedMessage]:
         from mcap.data_stream import ReadDataStream
-        from mcap.records import Channel, Message, Metadata, Schema
+        from mcap.records import Channel, Chunk, Message, Metadata, Schema
         from mcap.stream_reader import breakup_chunk
-        from mcap.records import Chunk
 
         rep = self.report
         try:

@@ -12,11 +12,11 @@ import sys
 import time
 
 import pytest
-from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai
 
 from mocapd.daemon.config import CameraConfig
 from mocapd.daemon.errors import DeviceError, DeviceNotAvailable
 from mocapd.drivers.cameras import cv2_capture, open_camera
+from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai
 
 
 @pytest.fixture
