@@ -332,7 +332,7 @@ class _CameraWorker:
         self.up = False
         self.ended = False
         self.last_frame_mono = 0.0
-        self.last_ts = -1
+        self.last_ts: int | None = None
         self.detector = None
         self._threads: list[threading.Thread] = []
 
@@ -399,7 +399,7 @@ class _CameraWorker:
                 if p.data_time and "pts_ns" in f.meta:
                     # replay: the file's own time, identical on every run
                     f = dataclasses.replace(f, timestamp_ns=int(f.meta["pts_ns"]))
-                if f.timestamp_ns <= self.last_ts:  # a driver must never go back in time
+                if self.last_ts is not None and f.timestamp_ns <= self.last_ts:  # a driver must never go back in time
                     log.debug("camera %s: frame out of order dropped", self.name)
                     continue
                 self.last_ts = f.timestamp_ns
@@ -655,9 +655,9 @@ class Pipeline:
             self._skew_latest[name] = ts
             self._skew_cv.notify_all()
             while not self._abort.is_set():
-                others = [self._skew_latest.get(n, -1) for n in self.workers
+                others = [self._skew_latest.get(n) for n in self.workers
                           if n != name and n not in self._skew_finished]
-                if not others or ts <= min(others) + self.SKEW_LIMIT_NS:
+                if not others or (None not in others and ts <= min(others) + self.SKEW_LIMIT_NS):
                     return
                 self._skew_cv.wait(_POLL_S)
 
@@ -721,10 +721,10 @@ class Pipeline:
             now = max(latest.values(), default=0) + 10_000_000_000
         elif self.lossless:
             # data time: a set is given up on only once every unfinished camera is past it
-            alive = [latest.get(n, -1) for n in self.workers if n not in finished]
-            now = min(alive) if alive else max(latest.values(), default=0)
-            if now < 0:
+            alive = [latest.get(n) for n in self.workers if n not in finished]
+            if None in alive:  # a camera has not delivered yet: its first frame may belong here
                 return []
+            now = min(alive) if alive else max(latest.values(), default=0)
         elif getattr(self, "_live_ts", True):
             now = time.monotonic_ns()
         else:  # realtime replay of files stamped with their own time

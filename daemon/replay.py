@@ -59,7 +59,8 @@ def add_arguments(p) -> None:
 
 # ------------------------------------------------------------------ config
 def mcap_cameras(path: Path) -> list[str]:
-    """Camera names of a recording: its ``/<camera>/image`` topics, in channel order."""
+    """Camera names of a recording: its ``/<camera>/image`` topics, sorted (channel
+    order depends on which camera wrote first, so it is not stable)."""
     from mcap.reader import make_reader
 
     try:
@@ -75,7 +76,7 @@ def mcap_cameras(path: Path) -> list[str]:
             names.append(parts[0])
     if not names:
         raise MocapError(f"{path}: no /<camera>/image topic in this recording")
-    return names
+    return sorted(names)
 
 
 def mcap_calibration(path: Path) -> dict:

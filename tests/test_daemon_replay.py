@@ -101,3 +101,31 @@ def test_replay_cli_on_the_demo_clip_is_deterministic(tmp_path, pose2sim_demo):
     d = np.load(tmp_path / "p0.npz")
     assert d["poses"].shape == (10, 72) and (d["tracking"] != "none").sum() >= 8
     assert np.isfinite(d["poses"][d["tracking"] == "tracking"]).all()
+
+
+def test_replay_of_a_recording_gives_back_its_frames(tmp_path):
+    """fake cameras → real recorder; then the recording through the real mcap camera."""
+    rec_mod = pytest.importorskip("mocapd.drivers.recording")
+    from mocapd.drivers.cameras import open_camera
+
+    rig = FakeRig(fps=60, n_frames=30, file_time=True)
+    cfg = replay_config(_videos(tmp_path, 2), outputs=False)
+    comp = make_components(rig, [FakeSink(queue_len=100)], recorder=rec_mod.McapRecorder)
+    calib = calibration_for([c.name for c in cfg.cameras])
+    first = run_replay(cfg, fast=True, calibration=calib, components=comp, out_recording=tmp_path / "r.mcap")
+    assert first.frames == 30
+
+    cfg2 = replay_config([tmp_path / "r.mcap"], outputs=False)
+    assert [c.name for c in cfg2.cameras] == ["cam0", "cam1"] and cfg2.cameras[0].kind == "mcap"
+    comp2 = make_components(rig, [FakeSink(queue_len=100)])
+    comp2.open_camera = open_camera
+    from mocapd.daemon.replay import mcap_calibration
+
+    cal2 = mcap_calibration(tmp_path / "r.mcap")
+    assert set(cal2) == {"cam0", "cam1"}
+    second = run_replay(cfg2, fast=True, calibration=cal2, components=comp2)
+    assert second.frames == 30 and second.extra["multiview"]
+    a = results_to_arrays(first.results, first.cameras)
+    b = results_to_arrays(second.results, second.cameras)
+    assert np.array_equal(np.diff(a["timestamps_ns"]), np.diff(b["timestamps_ns"]))
+    assert (b["tracking"] == "tracking").all()
