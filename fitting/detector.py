@@ -150,7 +150,7 @@ class HogDetector:
         img = cv2.resize(image_bgr, (round(w * k), round(h * k)), interpolation=cv2.INTER_AREA) if k < 1 else image_bgr
         rects, weights = self.hog.detectMultiScale(img, winStride=(8, 8), padding=(16, 16), scale=1.05)
         dets = []
-        for (x, y, rw, rh), sc in zip(rects, np.ravel(weights)):
+        for (x, y, rw, rh), sc in zip(rects, np.ravel(weights), strict=False):
             box = np.array([x, y, x + rw, y + rh], np.float64) / k
             # HOG windows are 64x128 with the person in the middle ~ 3/4 of the height
             c = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])

@@ -10,20 +10,24 @@ several bones are combined for robustness.
 
 Methods (``method=``):
 
-* ``"world"`` (default when the model gives metric root-relative keypoints,
-  BlazePose's world landmarks): the world landmarks are rescaled so that their
+* ``"world"`` (for models that give metric root-relative keypoints, BlazePose's
+  world landmarks): the world landmarks are rescaled so that their
   reference bones have the stature's lengths, then the root translation ``T``
   is solved in closed form (linear least squares) so that ``T + W_k`` projects
   onto the 2D keypoints (``n_k × (T + W_k) = 0``, confidence-weighted).
-  Measured on the Pose2Sim demo against a four-view triangulation, this is
-  the better of the two (see docs/architecture.md and tests/test_perception_real.py).
-* ``"rel_depth"``: relative depth along the rays.  ``depth_unit = "pixels"``
+* ``"rel_depth"`` (default): relative depth along the rays.  ``depth_unit = "pixels"``
   (BlazePose's z: hip-relative depth in the image's x scale, so the metric
   offset is ``z_px Z / f``) makes every keypoint ``X_k = n_k Z (1 + z_k / f)``,
   linear in the root depth ``Z``; ``"metres"`` / ``"bone"`` (a heatmap model's
   relative depth, metric or in units of the reference-bone sum) gives Iqbal's
   quadratic ``|Z p + q|² = L²`` per bone, whose larger root is taken and the
   bones' roots combined by a weighted median.
+
+Measured on the Pose2Sim demo against a four-view triangulation (stature
+1.70 m assumed, all 4 views x 100 frames): root-depth error 4.5 % with
+BlazePose's relative z (scaled by the spec's measured ``depth_scale``) against
+8.1 % with its world landmarks; root-relative keypoint error 114 vs 124 mm.
+So "auto" uses the relative depth (tests/test_perception_real.py re-measures it).
 
 A depth sensor's metric depth at the root (``root_depth_m``, or ``depth_m`` —
 an (H, W) depth image aligned to the colour image, OAK stereo) wins over the
@@ -130,7 +134,7 @@ def iqbal_root_depth(n: np.ndarray, dz_m: np.ndarray, bones_m: np.ndarray, w_bon
     and take the larger root; bones are combined by their confidence-weighted median."""
     nh = np.concatenate([n, np.ones((len(n), 1))], axis=1)
     roots, ws = [], []
-    for (a, b), L, w in zip(REF_BONES, bones_m, w_bone):
+    for (a, b), L, w in zip(REF_BONES, bones_m, w_bone, strict=False):
         if w <= 0:
             continue
         p = nh[a] - nh[b]
@@ -183,7 +187,7 @@ def lift(
     root_depth_m: metric depth (camera z) of the pelvis from a sensor: wins.
     depth_m: (H, W) metric depth image aligned with the colour image; used
         for the root depth when ``root_depth_m`` is not given.
-    method: "auto" (world when ``kp.world_m`` is given, else rel_depth), "world", "rel_depth".
+    method: "auto" (rel_depth, or world when the model gives no relative depth), "world", "rel_depth".
     depth_unit: for rel_depth — "pixels" (BlazePose z), "metres", or "bone"
         (units of the reference-bone sum).
     Keypoints with confidence 0 are placed at the root (confidence stays 0).
@@ -198,8 +202,8 @@ def lift(
     n = camera.undistort_points(kp.uv_px)
     if root_depth_m is None and depth_m is not None:
         root_depth_m = root_depth_from_image(np.asarray(depth_m), kp.uv_px, conf)
-    if method == "auto":
-        method = "world" if kp.world_m is not None else "rel_depth"
+    if method == "auto":  # measured: relative depth lifts better than the world landmarks (module doc)
+        method = "rel_depth" if (np.any(kp.rel_depth != 0) or kp.world_m is None) else "world"
     wb = _bone_weights(conf)
     b = np.asarray(REF_BONES)
     if method == "world":

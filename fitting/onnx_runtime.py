@@ -212,7 +212,7 @@ def _dims_match(actual, expected) -> bool:
         return True
     if len(actual) != len(expected):
         return False
-    for a, e in zip(actual, expected):
+    for a, e in zip(actual, expected, strict=False):
         if e in (None, -1) or not isinstance(a, int):
             continue
         if a != e:
@@ -318,4 +318,4 @@ class OnnxModel:
             res = self.session.run(None, {self.spec.input_name: x})
         except Exception as e:
             raise ModelError(f"{self.spec.onnx_path}: inference failed: {e}") from e
-        return dict(zip(self._all_outputs, res))
+        return dict(zip(self._all_outputs, res, strict=False))

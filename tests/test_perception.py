@@ -16,12 +16,16 @@ from mocapd.daemon.errors import ModelError  # noqa: E402
 from mocapd.drivers.frame import Frame  # noqa: E402
 from mocapd.fitting.decode import decode, integral_2p5d, refine_from_heatmaps  # noqa: E402
 from mocapd.fitting.lifting import (  # noqa: E402
-    ANTHROPOMETRIC_FRACTIONS, REF_BONES, iqbal_root_depth, lift, reference_bone_lengths,
+    ANTHROPOMETRIC_FRACTIONS,
+    REF_BONES,
+    iqbal_root_depth,
+    lift,
+    reference_bone_lengths,
 )
 from mocapd.fitting.onnx_runtime import OnnxModel, load_spec, to_halpe  # noqa: E402
 from mocapd.fitting.perception import PersonKeypointDetector  # noqa: E402
 from mocapd.fitting.roi import Roi, roi_from_body, roi_from_points  # noqa: E402
-from mocapd.fitting.types import HALPE_26, HALPE_INDEX, Keypoints2p5D  # noqa: E402
+from mocapd.fitting.types import HALPE_INDEX, Keypoints2p5D  # noqa: E402
 
 K_NAMES = ["pelvis", "lsho", "rsho", "lhip", "rhip"]
 HM = 8  # heatmap side
@@ -142,7 +146,7 @@ def test_heatmap_model_plugs_into_the_detector_without_code(tmp_path):
     kp = det.process(Frame("c0", img, 123, 7))
     assert kp is not None and kp.timestamp_ns == 123 and kp.seq == 7
     sc = IN / HM
-    for name, (r, c) in zip(["hip", "l_shoulder", "r_shoulder", "l_hip", "r_hip"], peaks):
+    for name, (r, c) in zip(["hip", "l_shoulder", "r_shoulder", "l_hip", "r_hip"], peaks, strict=False):
         i = HALPE_INDEX[name]
         crop_uv = np.array([(c + 0.5) * sc - 0.5, (r + 0.5) * sc - 0.5])
         assert kp.uv_px[i] == pytest.approx((crop_uv + 0.5) * 2 - 0.5, abs=1e-6)
@@ -284,7 +288,7 @@ def _body_and_camera(stature=1.70, seed=0):
     X[19] = (X[11] + X[12]) / 2
     chains = {5: 11, 6: 12, 13: 11, 14: 12}
     dirs = {5: [0.2, -1, 0.1], 6: [-0.2, -1, -0.1], 13: [0.05, 1, 0.3], 14: [-0.05, 1, -0.2]}
-    Lb = {tuple(b): l for b, l in zip(REF_BONES, L)}
+    Lb = {tuple(b): length for b, length in zip(REF_BONES, L, strict=True)}
     for child, par in chains.items():
         d = np.array(dirs[child], float)
         X[child] = X[par] + Lb[tuple(sorted((par, child)))] * d / np.linalg.norm(d)

@@ -220,7 +220,7 @@ def check(tflite: Path, onnx_path: Path) -> dict:
     ref = {d["name"]: interp.get_tensor(d["index"]) for d in interp.get_output_details()}
     sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
     iname = sess.get_inputs()[0].name
-    got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {iname: x})))
+    got = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, {iname: x}), strict=False))
     diffs = {}
     for name, r in ref.items():
         cand = [g for g in got.values() if g.shape == r.shape]
@@ -237,7 +237,7 @@ def check(tflite: Path, onnx_path: Path) -> dict:
 
 def notice(rec: dict, licence: str) -> str:
     rows = []
-    for key, e in rec["models"].items():
+    for _key, e in rec["models"].items():
         if "onnx" in e:
             rows.append(f"| `{e['onnx']}` | `{e['member']}` | `{e['tflite_sha256']}` | `{e['onnx_sha256']}` | {e['onnx_bytes']} |")
         else:

@@ -1,0 +1,190 @@
+"""``mocapd keypoints INPUT --out KP.npz [--camera-calib FILE] [--overlay OUT.mp4]``
+
+Runs perception (and lifting) on a video file or an image folder and writes
+
+* ``kp2d`` (T, 26, 2) pixels of the original (distorted) image (NaN: no person),
+* ``conf`` (T, 26), ``kp3d`` (T, 26, 3) camera-space metres (NaN: no person),
+* ``timestamps_ns`` (T,), ``found`` (T,) bool, ``presence`` (T,), ``rel_depth`` (T, 26),
+* ``camera`` (name), ``K`` (3, 3) and ``size_wh`` of the camera model used,
+  ``keypoint_names`` (the Halpe-26 order).
+
+Without ``--camera-calib`` the intrinsics come from ``--hfov`` (degrees).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from mocapd.fitting.types import HALPE_26, HALPE_BONES, N_KP
+
+log = logging.getLogger(__name__)
+IMAGE_EXT = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff"}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", help="video file or folder of images")
+    p.add_argument("--out", required=True, help="output .npz")
+    p.add_argument("--camera-calib", help="calibration file (anipose/Pose2Sim TOML or Qualisys .qca.txt)")
+    p.add_argument("--camera", help="camera name in the calibration (default: matches the input's name, else the first)")
+    p.add_argument("--hfov", type=float, default=70.0, help="horizontal FOV (deg) when no calibration is given")
+    p.add_argument("--overlay", help="write a video with the skeleton drawn on each frame")
+    p.add_argument("--model", default="blazepose_full", help="shipped model name or .onnx/.toml path")
+    p.add_argument("--stature", type=float, default=1.70, help="assumed body height (m) for the metric scale")
+    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads")
+    p.add_argument("--detector", choices=["blazepose", "hog", "none"], default="blazepose")
+    p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
+    p.add_argument("--fps", type=float, default=30.0, help="image folders: frame rate for timestamps")
+
+
+def _frames(path: Path, fps: float):
+    """Yield (index, timestamp_ns, image_bgr) from a video or an image folder."""
+    import cv2
+
+    if path.is_dir():
+        files = sorted(f for f in path.iterdir() if f.suffix.lower() in IMAGE_EXT)
+        for i, f in enumerate(files):
+            img = cv2.imread(str(f), cv2.IMREAD_COLOR)
+            if img is None:
+                log.warning("skipping unreadable image %s", f)
+                continue
+            yield i, int(round(i * 1e9 / fps)), img
+        return
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        from mocapd.daemon.errors import DeviceNotAvailable
+
+        raise DeviceNotAvailable(f"cannot open video {path}")
+    vfps = cap.get(cv2.CAP_PROP_FPS) or fps
+    i = 0
+    try:
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            yield i, int(round(i * 1e9 / vfps)), img
+            i += 1
+    finally:
+        cap.release()
+
+
+def video_fps(path: Path, default: float) -> float:
+    import cv2
+
+    if path.is_dir():
+        return default
+    cap = cv2.VideoCapture(str(path))
+    f = cap.get(cv2.CAP_PROP_FPS) or default
+    cap.release()
+    return float(f)
+
+
+def draw_skeleton(img: np.ndarray, uv: np.ndarray, conf: np.ndarray, thickness: int | None = None) -> np.ndarray:
+    """Draw the Halpe-26 skeleton (confident keypoints only) on a copy of ``img``."""
+    import cv2
+
+    out = img.copy()
+    t = thickness or max(2, img.shape[0] // 300)
+    for a, b in HALPE_BONES:
+        if conf[a] > 0 and conf[b] > 0:
+            left = "l_" in HALPE_26[b]
+            col = (255, 128, 0) if left else ((0, 128, 255) if "r_" in HALPE_26[b] else (0, 220, 0))
+            cv2.line(out, tuple(int(round(x)) for x in uv[a]), tuple(int(round(x)) for x in uv[b]), col, t, cv2.LINE_AA)
+    for k in range(N_KP):
+        if conf[k] > 0:
+            cv2.circle(out, tuple(int(round(x)) for x in uv[k]), t + 1, (255, 255, 255), -1, cv2.LINE_AA)
+    return out
+
+
+def _camera_model(args, name: str, size_wh):
+    from mocapd.calibration.camera import CameraModel
+
+    if not args.camera_calib:
+        return CameraModel.from_fov(name, size_wh, args.hfov)
+    from mocapd.calibration.formats import load_calibration
+
+    cams = load_calibration(args.camera_calib)
+    if not cams:
+        from mocapd.daemon.errors import ConfigError
+
+        raise ConfigError(f"{args.camera_calib}: no cameras in the calibration")
+    key = args.camera or next((k for k in cams if k == name or k in name or name in k), None) or next(iter(cams))
+    if key not in cams:
+        from mocapd.daemon.errors import ConfigError
+
+        raise ConfigError(f"{args.camera_calib}: no camera {key!r} (has {sorted(cams)})")
+    return cams[key]
+
+
+def main(args) -> int:
+    import cv2
+
+    from mocapd.daemon.config import ModelConfig
+    from mocapd.drivers.frame import Frame
+    from mocapd.fitting.lifting import lift
+    from mocapd.fitting.perception import PersonKeypointDetector
+
+    src = Path(args.input)
+    if not src.exists():
+        log.error("input %s does not exist", src)
+        return 2
+    cfg = ModelConfig(path=args.model, intra_op_threads=args.threads, detector=args.detector, stature_m=args.stature)
+    det = PersonKeypointDetector(cfg, with_mask=False)
+    name = src.stem
+    cam = None
+    writer = None
+    rows = {k: [] for k in ("kp2d", "conf", "kp3d", "timestamps_ns", "found", "presence", "rel_depth")}
+    fps = video_fps(src, args.fps)
+    for i, ts, img in _frames(src, args.fps):
+        if args.max_frames and i >= args.max_frames:
+            break
+        h, w = img.shape[:2]
+        if cam is None:
+            cam = _camera_model(args, name, (w, h))
+        kp = det.process(Frame(name, img, ts, i, camera_model=cam))
+        rows["timestamps_ns"].append(ts)
+        if kp is None:
+            rows["kp2d"].append(np.full((N_KP, 2), np.nan))
+            rows["conf"].append(np.zeros(N_KP))
+            rows["kp3d"].append(np.full((N_KP, 3), np.nan))
+            rows["found"].append(False)
+            rows["presence"].append(0.0)
+            rows["rel_depth"].append(np.full(N_KP, np.nan))
+        else:
+            k3 = lift(kp, cam, scale_m=args.stature)
+            rows["kp2d"].append(kp.uv_px)
+            rows["conf"].append(kp.conf)
+            rows["kp3d"].append(k3.xyz_m)
+            rows["found"].append(True)
+            rows["presence"].append(kp.presence)
+            rows["rel_depth"].append(kp.rel_depth)
+        if args.overlay:
+            if writer is None:
+                Path(args.overlay).parent.mkdir(parents=True, exist_ok=True)
+                writer = cv2.VideoWriter(str(args.overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                if not writer.isOpened():
+                    log.error("cannot write overlay video %s", args.overlay)
+                    return 2
+            writer.write(draw_skeleton(img, rows["kp2d"][-1], rows["conf"][-1]) if rows["found"][-1] else img)
+    if writer is not None:
+        writer.release()
+    T = len(rows["timestamps_ns"])
+    if T == 0:
+        log.error("no frames read from %s", src)
+        return 2
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(
+        out,
+        kp2d=np.asarray(rows["kp2d"], np.float64), conf=np.asarray(rows["conf"], np.float64),
+        kp3d=np.asarray(rows["kp3d"], np.float64), timestamps_ns=np.asarray(rows["timestamps_ns"], np.int64),
+        found=np.asarray(rows["found"], bool), presence=np.asarray(rows["presence"], np.float64),
+        rel_depth=np.asarray(rows["rel_depth"], np.float64), camera=np.asarray(cam.name), K=cam.K,
+        size_wh=np.asarray(cam.size_wh), keypoint_names=np.asarray(HALPE_26),
+    )
+    found = int(np.sum(rows["found"]))
+    print(f"{src}: {T} frames, person in {found} ({100.0 * found / T:.1f} %), detector runs {det.detections}; wrote {out}")
+    return 0
