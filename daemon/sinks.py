@@ -319,7 +319,7 @@ class HardwareSink(Sink):
             self._rate.tick(now)
         except DeviceError as e:
             self._lost(e, now)
-        except SafetyError as e:  # cannot happen after SafetyLayer.step; refuse and report
+        except (SafetyError, ValueError, OverflowError) as e:  # validated at build; refuse and report
             self._error(e)
 
     def _run(self) -> None:

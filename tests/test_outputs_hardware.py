@@ -437,3 +437,33 @@ def test_reconnect_under_estop_keeps_torque_off():
     pkts = split_dxl(drain(s))
     assert list(pkts[0][2][4:]) == [1, 1, 2, 1] and pkts[1][2][:2] == bytes([116, 0])  # enable, then goals
     s.driver.close()
+
+
+def test_dbc_channel_limits_must_fit_the_signal(tmp_path):
+    from mocapd.daemon.config import ChannelConfig
+    from mocapd.daemon.errors import ConfigError
+
+    (tmp_path / "joint.dbc").write_text(TEST_DBC)
+    ch = ChannelConfig(name="j", index=0, joint="l_knee", unit="deg", neutral=0.0, min=-200.0, max=90.0,
+                       max_speed=10.0, signal="S0")
+    cfg = OutputConfig(kind="dbc", port="x", interface="virtual", dbc="joint.dbc", message="JointCmd", channels=[ch])
+    with pytest.raises(ConfigError, match="exceed"):
+        build_sinks([cfg], config_dir=tmp_path)
+    bad = cfg.model_copy(update={"channels": [ch.model_copy(update={"min": -90.0, "signal": "Nope"})]})
+    with pytest.raises(ConfigError, match="no signal"):
+        build_sinks([bad], config_dir=tmp_path)
+
+
+@pytest.mark.parametrize("kind,update", [
+    ("maestro", {"max": 5000.0}),  # beyond the 14-bit quarter-us range
+    ("ssc32", {"index": 40}),  # SSC-32 has channels 0..31
+    ("odrive", {"index": 64}),  # CAN Simple node ids are 6 bits
+])
+def test_limits_the_wire_cannot_carry_are_config_errors(kind, update):
+    from mocapd.daemon.errors import ConfigError
+
+    chans = channels(kind, 1)
+    chans = [chans[0].model_copy(update=update)]
+    cfg = OutputConfig(kind=kind, port="loop://" if kind != "odrive" else "v", interface="virtual", channels=chans)
+    with pytest.raises(ConfigError, match="cannot be sent"):
+        build_sinks([cfg])

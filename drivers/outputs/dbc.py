@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from mocapd.daemon.errors import ConfigError
+from mocapd.daemon.errors import ConfigError, SafetyError
 
 
 class DbcEncoder:
@@ -33,18 +33,30 @@ class DbcEncoder:
             raise ConfigError(f"{dbc_path}: message {message} has no signal(s) {unknown} (has {sorted(names)})")
         self.signals = list(signals)
         self.base = {}
-        for s in self.msg.signals:
-            init = s.raw_initial if getattr(s, "raw_initial", None) is not None else 0
-            self.base[s.name] = s.scale * init + s.offset if init else (s.minimum if s.minimum and s.minimum > 0 else 0)
+        for sig in self.msg.signals:
+            v = sig.scale * sig.raw_initial + sig.offset if getattr(sig, "raw_initial", None) is not None else 0.0
+            lo, hi = sig.minimum, sig.maximum
+            if lo is not None and hi is not None and lo < hi:
+                v = min(max(v, lo), hi)
+            self.base[sig.name] = v
         self.base.update(static or {})
         self.frame_id = self.msg.frame_id
         self.is_extended_id = self.msg.is_extended_frame
 
+    def signal_range(self, name: str) -> tuple[float | None, float | None]:
+        sig = self.msg.get_signal_by_name(name)
+        lo, hi = sig.minimum, sig.maximum
+        return (lo, hi) if lo is not None and hi is not None and lo < hi else (None, None)
+
     def encode(self, values: Sequence[float]) -> bytes:
+        """Encode one message; raises SafetyError if cantools refuses a value (out of the signal's range)."""
         data = dict(self.base)
         for s, v in zip(self.signals, values, strict=True):
             data[s] = float(v)
-        return bytes(self.msg.encode(data))
+        try:
+            return bytes(self.msg.encode(data))
+        except Exception as e:  # cantools EncodeError / ValueError: never send a frame it could not encode
+            raise SafetyError(f"DBC {self.msg.name}: cannot encode {data}: {e}") from e
 
     def decode(self, payload: bytes) -> dict:
         return dict(self.msg.decode(payload))

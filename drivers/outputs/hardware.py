@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from mocapd.daemon.errors import ConfigError, DeviceIOError, DeviceNotAvailable
+from mocapd.daemon.errors import ConfigError, DeviceIOError, DeviceNotAvailable, SafetyError
 from mocapd.drivers.outputs import cubemars, dynamixel, maestro, odrive, ssc32
 
 log = logging.getLogger(__name__)
@@ -173,6 +174,19 @@ class Driver:
         self.index = np.array([c.index for c in self.channels], dtype=np.int64)
         self.baudrate = int(cfg.baudrate or DEFAULT_BAUD[cfg.kind])
         self.link = self._make_link()
+
+    def validate(self) -> None:
+        """Encode min, neutral and max once: limits the wire cannot carry are a ConfigError now, not later."""
+        for attr in ("min", "neutral", "max"):
+            v = np.array([getattr(c, attr) for c in self.channels], dtype=np.float64)
+            try:
+                if isinstance(self, _CanDriver):
+                    self.frames(v)
+                else:
+                    self.encode(v)
+            except (ValueError, OverflowError, SafetyError, struct.error) as e:
+                raise ConfigError(f"output {self.cfg.sink_name}: channel {attr} values {v.tolist()} cannot be "
+                                  f"sent as {self.kind} commands: {e}") from e
 
     def _make_link(self):
         return SerialLink(self.cfg.port, self.baudrate)
@@ -323,6 +337,11 @@ class DbcDriver(_CanDriver):
         if not p.is_absolute() and config_dir is not None:
             p = Path(config_dir) / p
         self.encoder = DbcEncoder(p, cfg.message, [c.signal for c in self.channels], cfg.static_signals)
+        for c in self.channels:
+            lo, hi = self.encoder.signal_range(c.signal)
+            if lo is not None and (c.min < lo or c.max > hi):
+                raise ConfigError(f"output {cfg.sink_name}: channel {c.name!r} limits [{c.min}, {c.max}] exceed "
+                                  f"signal {c.signal} range [{lo}, {hi}] in {p.name}")
 
     def frames(self, commands):
         return [(self.encoder.frame_id, self.encoder.encode(commands), self.encoder.is_extended_id)]
@@ -339,7 +358,9 @@ def make_driver(cfg, config_dir: str | Path | None = None) -> Driver:
         cls = DRIVERS[cfg.kind]
     except KeyError as e:
         raise ConfigError(f"{cfg.kind!r} is not a hardware output") from e
-    return cls(cfg, config_dir)
+    d = cls(cfg, config_dir)
+    d.validate()
+    return d
 
 
 def budget_table(kinds: Sequence[str] = tuple(DRIVERS), channels: int = 24, rate_hz: float = 100.0) -> list[Budget]:
