@@ -294,3 +294,26 @@ def test_estop_reaches_the_fanout():
     pipe.estop()
     assert sinks[0].estopped and pipe.stats()["estop"]
     pipe.stop(2)
+
+
+def test_pose_filter_smooths_and_keeps_joints_consistent():
+    from mocapd.fitting.toy_body import make_toy_body
+
+    body = make_toy_body()
+    res = {}
+    for enabled in (False, True):
+        fitter = FakeFitter()
+        fitter.body = body
+        out = []
+        pipe = Pipeline(config(1, filter={"enabled": enabled, "target": "pose", "min_cutoff_hz": 0.3}),
+                        make_components(FakeRig(fps=60, n_frames=40, file_time=True), [FakeSink(queue_len=100)],
+                                        fitter),
+                        lossless=True, on_result=out.append)
+        pipe.start()
+        assert pipe.wait_done(5)
+        pipe.stop(2)
+        res[enabled] = out
+    raw, filt = res[False][-1].pose, res[True][-1].pose
+    assert filt.pose_aa[0, 0] < raw.pose_aa[0, 0]  # the ramping root angle lags when filtered
+    j = body.joints(filt.pose_aa.reshape(1, 72), filt.betas, filt.trans_m[None], filt.scale)[0]
+    assert np.allclose(j, filt.joints_m)

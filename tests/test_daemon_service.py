@@ -243,6 +243,8 @@ def test_metrics_endpoint_and_status_table(tmp_path):
         assert wait_until(lambda: svc.pipeline.published > 20)
         time.sleep(0.3)
         out["m"] = scrape(svc.metrics_server.url)
+        out["cli"] = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "status", "--url",
+                                     svc.metrics_server.url], capture_output=True, text=True, timeout=60)
         kill(signal.SIGTERM)
 
     t = in_thread(script)
@@ -255,6 +257,8 @@ def test_metrics_endpoint_and_status_table(tmp_path):
     table = format_status(m)
     assert "perception" in table and "e2e" in table and "tracking: tracking" in table
     assert "camera cam0: up" in table
+    cli = out["cli"]
+    assert cli.returncode == 0 and "perception" in cli.stdout and "tracking:" in cli.stdout, cli.stderr
 
 
 def test_invalid_config_is_refused_at_start_naming_the_key(tmp_path):
