@@ -58,6 +58,7 @@ __all__ = [
     "SPLIT",
     "ZERO",
     "HINGE",
+    "FILL",
 ]
 
 _H = HALPE_INDEX
@@ -69,28 +70,43 @@ def _k(*names: str) -> tuple[int, ...]:
 
 
 # --- correspondence table ----------------------------------------------------
-# Several children: Kabsch over a rigid-ish neighbourhood (global rotation).
-KABSCH: dict[int, tuple[int, ...]] = {
-    _J["pelvis"]: _k("hip", "l_hip", "r_hip", "neck"),  # hips give left-right, neck gives up
-    _J["spine3"]: _k("neck", "l_shoulder", "r_shoulder", "hip"),  # thorax; shared over SPLIT
+# Several children: weighted Kabsch over a rigid-ish neighbourhood (global rotation);
+# (keypoints, weights). The low-weight points only matter when the others are missing.
+KABSCH: dict[int, tuple[tuple[int, ...], tuple[float, ...]]] = {
+    # hips give left-right, neck (and, faintly, the shoulders) give up
+    _J["pelvis"]: (_k("hip", "l_hip", "r_hip", "neck", "l_shoulder", "r_shoulder"),
+                   (1.0, 1.0, 1.0, 1.0, 0.2, 0.2)),
+    # thorax (spine3's global rotation, shared over SPLIT): shoulders, neck, and the hips for up
+    _J["spine3"]: (_k("neck", "l_shoulder", "r_shoulder", "hip", "l_hip", "r_hip"),
+                   (1.0, 1.0, 1.0, 1.0, 0.2, 0.2)),
+    _J["l_ankle"]: (_k("l_ankle", "l_heel", "l_big_toe", "l_small_toe"), (1.0, 1.0, 1.0, 1.0)),
+    _J["r_ankle"]: (_k("r_ankle", "r_heel", "r_big_toe", "r_small_toe"), (1.0, 1.0, 1.0, 1.0)),
+    _J["head"]: (_k("head", "nose", "l_eye", "r_eye", "l_ear", "r_ear"), (1.0,) * 6),
+}  # fmt: skip
+# Missing keypoints of these rigid sets are filled in from the set's Kabsch fit (only for the
+# one-child rules below; Procrustes and the refinement never see filled points).
+FILL: dict[int, tuple[int, ...]] = {
+    _J["pelvis"]: _k("hip", "l_hip", "r_hip"),
+    _J["spine3"]: _k("neck", "l_shoulder", "r_shoulder"),
     _J["l_ankle"]: _k("l_ankle", "l_heel", "l_big_toe", "l_small_toe"),
     _J["r_ankle"]: _k("r_ankle", "r_heel", "r_big_toe", "r_small_toe"),
     _J["head"]: _k("head", "nose", "l_eye", "r_eye", "l_ear", "r_ear"),
 }
-# One child: bone from mean("from" keypoints) to mean("to" keypoints).
-ONE_CHILD: dict[int, tuple[tuple[int, ...], tuple[int, ...]]] = {
-    _J["l_hip"]: (_k("l_hip"), _k("l_knee")),
-    _J["r_hip"]: (_k("r_hip"), _k("r_knee")),
-    _J["l_knee"]: (_k("l_knee"), _k("l_ankle")),
-    _J["r_knee"]: (_k("r_knee"), _k("r_ankle")),
-    _J["neck"]: (_k("neck"), _k("l_ear", "r_ear")),
-    _J["l_collar"]: (_k("neck"), _k("l_shoulder")),
-    _J["r_collar"]: (_k("neck"), _k("r_shoulder")),
-    _J["l_shoulder"]: (_k("l_shoulder"), _k("l_elbow")),
-    _J["r_shoulder"]: (_k("r_shoulder"), _k("r_elbow")),
-    _J["l_elbow"]: (_k("l_elbow"), _k("l_wrist")),
-    _J["r_elbow"]: (_k("r_elbow"), _k("r_wrist")),
-}
+# One child: the bone from mean("from" keypoints) to mean("to" keypoints); alternatives in
+# order of preference, the first whose keypoints are all present is used.
+ONE_CHILD: dict[int, tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]] = {
+    _J["l_hip"]: ((_k("l_hip"), _k("l_knee")), (_k("l_hip"), _k("l_ankle")), (_k("hip"), _k("l_knee"))),
+    _J["r_hip"]: ((_k("r_hip"), _k("r_knee")), (_k("r_hip"), _k("r_ankle")), (_k("hip"), _k("r_knee"))),
+    _J["l_knee"]: ((_k("l_knee"), _k("l_ankle")), (_k("l_knee"), _k("l_heel"))),
+    _J["r_knee"]: ((_k("r_knee"), _k("r_ankle")), (_k("r_knee"), _k("r_heel"))),
+    _J["neck"]: ((_k("neck"), _k("l_ear", "r_ear")), (_k("neck"), _k("head")), (_k("neck"), _k("nose"))),
+    _J["l_collar"]: ((_k("neck"), _k("l_shoulder")), (_k("r_shoulder"), _k("l_shoulder"))),
+    _J["r_collar"]: ((_k("neck"), _k("r_shoulder")), (_k("l_shoulder"), _k("r_shoulder"))),
+    _J["l_shoulder"]: ((_k("l_shoulder"), _k("l_elbow")), (_k("l_shoulder"), _k("l_wrist"))),
+    _J["r_shoulder"]: ((_k("r_shoulder"), _k("r_elbow")), (_k("r_shoulder"), _k("r_wrist"))),
+    _J["l_elbow"]: ((_k("l_elbow"), _k("l_wrist")),),
+    _J["r_elbow"]: ((_k("r_elbow"), _k("r_wrist")),),
+}  # fmt: skip
 # Hinge twist (an addition to the paper): a hip's / shoulder's twist is not ambiguous when the
 # knee / elbow is bent — the limb plane fixes it. joint: (middle kp, end kp, hinge axis of the
 # child joint in the model frame; the normal of the bent limb's plane, thigh x shank).
@@ -257,25 +273,31 @@ class Kama:
         self.kin = kin or Kinematics(body)
         self.parents = self.kin.parents
         self._shape_cache: tuple[bytes, ShapeState, np.ndarray] | None = None
-        # Kabsch sets padded to 6 points
+        # Kabsch sets padded to 6 points, with their table weights
         self._kab_joints = np.array(list(KABSCH), dtype=np.int64)
-        P = max(len(v) for v in KABSCH.values())
+        P = max(len(v[0]) for v in KABSCH.values())
         idx = np.zeros((len(KABSCH), P), dtype=np.int64)
         msk = np.zeros((len(KABSCH), P))
-        for r, pts in enumerate(KABSCH.values()):
+        for r, (pts, wts) in enumerate(KABSCH.values()):
             idx[r, : len(pts)] = pts
-            msk[r, : len(pts)] = 1.0
+            msk[r, : len(pts)] = wts
         self._kab_idx, self._kab_mask = idx, msk
         self._kab_row = {j: r for r, j in enumerate(KABSCH)}
-        # one-child from/to as weight matrices over keypoints (rows: joints)
-        self._oc_joints = np.array(list(ONE_CHILD), dtype=np.int64)
-        Wf = np.zeros((len(ONE_CHILD), N_KP))
-        Wt = np.zeros((len(ONE_CHILD), N_KP))
-        for r, (fr, to) in enumerate(ONE_CHILD.values()):
-            Wf[r, list(fr)] = 1.0
-            Wt[r, list(to)] = 1.0
-        self._oc_from, self._oc_to = Wf, Wt
-        self._oc_row = {j: r for r, j in enumerate(ONE_CHILD)}
+        # one-child alternatives as rows of "from"/"to" averaging weights over keypoints
+        self._alts: dict[int, list[tuple[tuple[int, ...], int]]] = {}
+        Wf, Wt = [], []
+        for j, alts in ONE_CHILD.items():
+            self._alts[j] = []
+            for fr, to in alts:
+                wf = np.zeros(N_KP)
+                wt = np.zeros(N_KP)
+                wf[list(fr)] = 1.0 / len(fr)
+                wt[list(to)] = 1.0 / len(to)
+                self._alts[j].append((tuple(fr) + tuple(to), len(Wf)))
+                Wf.append(wf)
+                Wt.append(wt)
+        self._alt_from, self._alt_to = np.array(Wf), np.array(Wt)
+        self._oc_row = self._alts  # joints with a one-child rule
 
     def _shape(self, betas) -> tuple[ShapeState, np.ndarray]:
         key = b"" if betas is None else np.asarray(betas, np.float64).tobytes()
@@ -328,9 +350,27 @@ class Kama:
         L[rows] = Lt
         a_[rows] = log_rotmat(Lt)
 
+    def _fill(self, X, c, cl, Xbar, kab):
+        """Keypoints of FILL sets missing from a successful Kabsch fit, predicted rigidly."""
+        miss = [(j, i) for j, pts in FILL.items() if kab[j][1] for i in pts if cl[i] <= 0]
+        if not miss:
+            return X, cl
+        X = X.copy()
+        cl = list(cl)
+        for j, i in miss:
+            R = kab[j][0]
+            pts, wts = KABSCH[j]
+            w = np.array([wt * c[p] for p, wt in zip(pts, wts, strict=True)])
+            P = list(pts)
+            mu, mub = w @ X[P] / w.sum(), w @ Xbar[P] / w.sum()
+            X[i] = mu + R @ (Xbar[i] - mub)
+            cl[i] = 1e-3  # usable by the one-child rules only
+        return X, cl
+
     def __call__(self, kp3d, conf, betas=None, min_conf: float = 0.0) -> KamaResult:
         X, c = sanitize(kp3d, conf, min_conf)
         sh, Xbar = self._shape(betas)
+        cl = c.tolist()
         par = self.parents
         G = np.empty((N_JOINTS, 3, 3))
         aa = np.zeros((N_JOINTS, 3))
@@ -338,12 +378,14 @@ class Kama:
         # 1. every Kabsch rotation at once: they are global and need no parent
         Rk, okk = self._kabsch_rows(list(range(len(self._kab_joints))), X, Xbar, c)
         kab = {int(j): (Rk[r], bool(okk[r])) for r, j in enumerate(self._kab_joints)}
+        X, cl = self._fill(X, c, cl, Xbar, kab)
         R0, ok0 = kab[0]
-        G[0] = R0 if ok0 else np.eye(3)
-        det[0] = ok0
-        # 2. thorax: the pelvis→thorax rotation shared equally over spine1..3
         Rt, okt = kab[SPLIT[-1]]
-        if okt:
+        # no usable pelvis set: the thorax's orientation is the best guess for the root
+        G[0] = R0 if ok0 else (Rt if okt else np.eye(3))
+        det[0] = ok0 or okt
+        # 2. thorax: the pelvis→thorax rotation shared equally over spine1..3
+        if okt and ok0:
             rel = log_rotmat((G[0].T @ Rt)[None])[0] / len(SPLIT)
             Ls = rotvec_to_rotmat(rel)
             det[list(SPLIT)] = True
@@ -355,18 +397,21 @@ class Kama:
         # 3. stages along the chain (parents final before each stage)
         kab_local = []
         for stage in _STAGES:
-            oc = [j for j in stage if j in self._oc_row]
+            oc, rows = [], []
+            for j in stage:
+                G[j] = G[par[j]]  # fallback: parent orientation (local zero)
+                if j in self._alts:
+                    for pts, row in self._alts[j]:
+                        if all(cl[i] > 0 for i in pts):
+                            oc.append(j)
+                            rows.append(row)
+                            break
             if oc:
-                r = [self._oc_row[j] for j in oc]
-                wf = self._oc_from[r] * c
-                wt = self._oc_to[r] * c
-                sf, st = wf.sum(1), wt.sum(1)
-                good = (sf > 0) & (st > 0)
-                wf /= np.where(sf > 0, sf, 1.0)[:, None]
-                wt /= np.where(st > 0, st, 1.0)[:, None]
-                d_obs = wt @ X - wf @ X
-                d_rest = wt @ Xbar - wf @ Xbar
-                good &= np.einsum("ni,ni->n", d_obs, d_obs) > 1e-12
+                wf = self._alt_from[rows]
+                wt = self._alt_to[rows]
+                d_obs = (wt - wf) @ X
+                d_rest = (wt - wf) @ Xbar
+                good = np.einsum("ni,ni->n", d_obs, d_obs) > 1e-12
                 Gp = G[par[oc]]
                 # the observed bone in the (twist-free) parent frame; the swing onto it is
                 # the local rotation with its twist about the rest bone dropped.

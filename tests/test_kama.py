@@ -169,9 +169,13 @@ def test_missing_and_nan_keypoints_are_ignored(toy, K):
     ok = conf > 0
     ok[H["r_ear"]] = False
     assert np.linalg.norm(r.kp_model[ok] - kp[ok], axis=1).mean() < 0.015
-    # a missing pelvis/hip set falls back to the rest orientation, still finite
+    # a missing hip set: the root follows the thorax; the whole torso missing: rest, finite
     c2 = np.ones(26)
-    c2[[H["hip"], H["l_hip"], H["r_hip"], H["neck"]]] = 0
+    c2[[H["hip"], H["l_hip"], H["r_hip"]]] = 0
+    r2 = K(kp, c2)
+    assert np.isfinite(r2.pose_aa).all() and r2.determined[0]
+    assert np.linalg.norm(r2.kp_model[c2 > 0] - kp[c2 > 0], axis=1).mean() < 0.03
+    c2[[H["neck"], H["l_shoulder"], H["r_shoulder"]]] = 0
     r2 = K(kp, c2)
     assert np.isfinite(r2.pose_aa).all() and not r2.determined[0]
     # nothing at all: rest pose, unit scale, finite
