@@ -5,7 +5,7 @@ linear system is built in normalised image coordinates, one pair of rows per
 view weighted by that view's confidence. Outlier views are found by
 consensus over view pairs (an exhaustive RANSAC: C ≤ ~10 cameras gives at most
 45 pairs, all solved at once for every point): each pair's triangulation is
-scored by how many views reproject within ``max_error_px`` and by their
+scored by how many views reproject within the outlier threshold and by their
 weighted error; the best pair's inliers are solved again with every inlier
 view, and a few Gauss-Newton steps then minimise the weighted reprojection
 error itself. Everything is batched over the N points.
@@ -18,6 +18,8 @@ from itertools import combinations
 import numpy as np
 
 from mocapd.calibration.camera import CameraModel
+
+DEFAULT_ERROR_FRAC = 0.03  # outlier threshold as a fraction of the longer image side
 
 
 def undistort_views(cams: list[CameraModel], uv_px: np.ndarray) -> np.ndarray:
@@ -99,7 +101,7 @@ def triangulate(
     uv: np.ndarray,
     conf: np.ndarray | None = None,
     min_views: int = 2,
-    max_error_px: float = 25.0,
+    max_error_px: float | None = None,
     min_conf: float = 0.0,
     refine_iters: int = 3,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -109,7 +111,9 @@ def triangulate(
     uv: (C, N, 2) distorted pixels; NaN = not seen.
     conf: (C, N) confidence in [0, 1] (None = all 1); a view with conf ≤ min_conf is unused.
     min_views: fewer consistent views than this → the point is NaN with confidence 0.
-    max_error_px: a view whose reprojection error exceeds this is an outlier.
+    max_error_px: a view whose reprojection error exceeds this is an outlier; None =
+        3 % of each camera's longer image side (58 px at 1920, 19 px at 640: body
+        keypoint noise grows with the image, a fixed number fits no rig).
     refine_iters: Gauss-Newton steps on the weighted reprojection error after the DLT.
 
     Returns ``xyz (N, 3)`` world metres (NaN where not triangulated), ``conf (N,)``
@@ -131,6 +135,10 @@ def triangulate(
     min_views = max(2, int(min_views))
     Rt = _extrinsics(cams)
     f_px = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams])
+    if max_error_px is None:
+        thr = np.array([DEFAULT_ERROR_FRAC * max(c.size_wh) for c in cams])[:, None]
+    else:
+        thr = np.full((C, 1), float(max_error_px))
 
     xyz = np.full((N, 3), np.nan)
     used = np.zeros((C, N), dtype=bool)
@@ -142,7 +150,7 @@ def triangulate(
     # 1. all valid views together; points whose views all agree are done.
     X_all = _dlt(Rt, xn, w)
     err, z = _residuals_px(Rt, f_px, X_all, xn)
-    ok_view = (err < max_error_px) & (z > 0) & valid
+    ok_view = (err < thr) & (z > 0) & valid
     agree = todo & (ok_view == valid).all(0)
     inl = np.where(agree[None], valid, False)
 
@@ -162,9 +170,9 @@ def triangulate(
                 continue
             Xp = _dlt(Rt, xr, wp)
             e, zz = _residuals_px(Rt, f_px, Xp, xr)
-            il = (e < max_error_px) & (zz > 0) & vr & pair_ok[None]
+            il = (e < thr) & (zz > 0) & vr & pair_ok[None]
             n = il.sum(0)
-            cost = np.where(il, wr * np.minimum(e, max_error_px), 0).sum(0) / np.maximum(
+            cost = np.where(il, wr * np.minimum(e, thr), 0).sum(0) / np.maximum(
                 np.where(il, wr, 0).sum(0), 1e-12)
             better = pair_ok & ((n > best_n) | ((n == best_n) & (cost < best_cost)))
             best_n = np.where(better, n, best_n)

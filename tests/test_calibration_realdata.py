@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mocapd.calibration.formats import import_qca, load_calibration, read_calibration, save_calibration, to_y_up
+from mocapd.calibration.formats import (
+    import_qca,
+    load_calibration,
+    read_calibration,
+    save_calibration,
+    to_y_up,
+)
 from mocapd.calibration.intrinsics import Board, calibrate_intrinsics
 
 pytestmark = pytest.mark.realdata
@@ -97,3 +103,56 @@ def test_cli_import_show(qca, tmp_path, capsys):
 
     d = json.loads(capsys.readouterr().out)
     assert abs(d["cameras"]["cam01"]["fx"] - 1681.24) < 0.01
+
+
+@pytest.mark.slow
+def test_triangulated_demo_person_has_human_geometry(pose2sim_demo, qca):
+    """Keypoints of the shipped perception model in the 4 views, triangulated with the imported
+    calibration, give a person of human size standing on the floor near the origin.
+    Wrong conventions (axes, units, distortion scale) break this."""
+    import cv2
+
+    try:
+        from mocapd.daemon.config import ModelConfig
+        from mocapd.drivers.frame import Frame
+        from mocapd.fitting.perception import PersonKeypointDetector
+        from mocapd.fitting.types import HALPE_INDEX as H
+
+        det = PersonKeypointDetector(ModelConfig(warmup_runs=0), with_mask=False)
+    except Exception as e:  # the perception area is not there (or has no model): not this test's subject
+        pytest.skip(f"perception not available: {e}")
+    from mocapd.calibration.triangulate import reprojection_error, triangulate
+
+    cams = import_qca(qca)
+    n_frames = 12
+    uv = np.full((4, n_frames, 26, 2), np.nan)
+    conf = np.zeros((4, n_frames, 26))
+    for c, name in enumerate(cams):
+        det.reset()
+        cap = cv2.VideoCapture(str(pose2sim_demo / "videos" / f"{name}.mp4"))
+        for i in range(n_frames):
+            ok, img = cap.read()
+            assert ok
+            k = det.process(Frame(name, img, i * 16_666_667, i))
+            if k is not None:
+                uv[c, i], conf[c, i] = k.uv_px, k.conf
+        cap.release()
+    w = np.where(conf > 0.3, conf, 0.0).reshape(4, -1)
+    xyz, c3, used = triangulate(list(cams.values()), uv.reshape(4, -1, 2), w)
+    seen2 = (w > 0).sum(0) >= 2
+    assert np.isfinite(xyz[seen2, 0]).mean() > 0.8
+    err = reprojection_error(list(cams.values()), xyz, uv.reshape(4, -1, 2), used)
+    assert np.nanmedian(err) < 25.0  # px, on 1920-pixel-high frames
+    X = xyz.reshape(n_frames, 26, 3)
+
+    def seg(a, b):
+        return float(np.nanmedian(np.linalg.norm(X[:, H[a]] - X[:, H[b]], axis=-1)))
+
+    assert 0.30 < seg("l_hip", "l_knee") < 0.50 and 0.30 < seg("r_hip", "r_knee") < 0.50
+    assert 0.28 < seg("l_knee", "l_ankle") < 0.48 and 0.28 < seg("r_knee", "r_ankle") < 0.48
+    assert 0.25 < seg("l_shoulder", "r_shoulder") < 0.48
+    feet = np.nanmedian(X[:, [H["l_ankle"], H["r_ankle"], H["l_heel"], H["r_heel"]], 2])
+    assert -0.05 < feet < 0.35  # on the floor (treadmill deck), z up
+    nose = np.nanmedian(X[:, H["nose"], 2])
+    assert 1.2 < nose - feet < 1.75  # a person about 1.7 m tall
+    assert np.linalg.norm(np.nanmedian(X[:, H["hip"], :2], axis=0)) < 2.0
