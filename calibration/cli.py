@@ -4,6 +4,7 @@
     mocapd calibrate extrinsics --intrinsics calib.toml --camera cam01 DIR_OR_VIDEO --camera cam02 ... --out calib.toml
     mocapd calibrate import-qca Calib.qca.txt --out calib.toml
     mocapd calibrate show calib.toml
+    mocapd calibrate board --board charuco --corners 6x4 --square-mm 40 --out board.png
 """
 
 from __future__ import annotations
@@ -52,6 +53,11 @@ def add_arguments(p) -> None:
     pq.add_argument("--y-up", action="store_true", help="re-express the z-up Qualisys world with y up")
     pq.add_argument("--out", required=True)
 
+    pb = sub.add_parser("board", help="write a printable board image (PNG)")
+    _board_args(pb)
+    pb.add_argument("--px-per-square", type=int, default=200, help="resolution of the image")
+    pb.add_argument("--out", required=True, help="PNG to write")
+
     ps = sub.add_parser("show", help="print a calibration file (TOML or .qca.txt)")
     ps.add_argument("file")
     ps.add_argument("--json", action="store_true", help="machine-readable output")
@@ -63,7 +69,23 @@ def main(args) -> int:
     if cmd is None:
         args._calib_parser.print_help()
         return 2
-    return {"intrinsics": _intrinsics, "extrinsics": _extrinsics, "import-qca": _import_qca, "show": _show}[cmd](args)
+    return {"intrinsics": _intrinsics, "extrinsics": _extrinsics, "import-qca": _import_qca, "board": _board_png,
+            "show": _show}[cmd](args)
+
+
+def _board_png(args) -> int:
+    import cv2
+
+    board = _board(args)
+    img = board.render(px_per_square=args.px_per_square, margin_px=args.px_per_square // 2)
+    if not cv2.imwrite(args.out, img):
+        from mocapd.calibration.intrinsics import CalibrationError
+
+        raise CalibrationError(f"cannot write {args.out}")
+    c, r = board.corners
+    print(f"wrote {args.out}: {board.kind} {c + 1}x{r + 1} squares ({c}x{r} inner corners); print it so a "
+          f"square measures {board.square_m * 1000:g} mm")
+    return 0
 
 
 def _board(args):

@@ -112,3 +112,13 @@ def test_cli_intrinsics_merges_into_existing_file(tmp_path, capsys):
     assert abs(cams["cam07"].K[0, 0] / 700 - 1) < 0.01
     assert (tmp_path / "calib_cam07_detections.png").exists()
     assert "RMS" in capsys.readouterr().out
+
+
+def test_cli_board_png_is_detectable(tmp_path):
+    from mocapd.daemon.cli import main
+
+    out = tmp_path / "board.png"
+    assert main(["calibrate", "board", "--board", "charuco", "--corners", "6x4", "--square-mm", "40",
+                 "--px-per-square", "60", "--out", str(out)]) == 0
+    d = detect_board(Board("charuco", (6, 4), 0.04), cv2.imread(str(out)))
+    assert d is not None and len(d.ids) == 24
