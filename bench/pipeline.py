@@ -22,11 +22,14 @@ import time
 
 import numpy as np
 
+CONFIG = None  # --config: model / fitting / filter settings
+
 
 def _cfg(videos, realtime: bool, loop: bool):
+    from mocapd.daemon.config import load_config
     from mocapd.daemon.replay import replay_config
 
-    cfg = replay_config(videos, realtime=realtime, outputs=False)
+    cfg = replay_config(videos, load_config(CONFIG), realtime=realtime, outputs=False)
     return cfg.model_copy(update={"cameras": [c.model_copy(update={"loop": loop}) for c in cfg.cameras]})
 
 
@@ -88,7 +91,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=8.0, help="live run length per view count")
     ap.add_argument("--views", type=int, nargs="+", default=[1, 4])
+    ap.add_argument("--config", default=None, help="config for model, fitting and filter (default: shipped)")
     a = ap.parse_args(argv)
+    global CONFIG
+    CONFIG = a.config
     import logging
 
     logging.basicConfig(level=logging.WARNING)

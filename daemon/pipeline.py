@@ -202,6 +202,20 @@ def sanitize_keypoints(kp: Keypoints2p5D | None, min_conf: float = 0.0) -> Keypo
     )
 
 
+_errors: dict[str, int] = {}
+
+
+def _stage_error(where: str, e: BaseException) -> None:
+    """Log a stage's fault: the first few in full, then every 100th (no log spin)."""
+    n = _errors[where] = _errors.get(where, 0) + 1
+    if isinstance(e, MocapError) and n <= 5:
+        log.error("%s: %s", where, e)
+    elif n <= 3:
+        log.error("%s failed: %s", where, e, exc_info=e)
+    elif n % 100 == 0:
+        log.error("%s: %d failures so far, latest: %s", where, n, e)
+
+
 def _n_good(conf: np.ndarray, thr: float) -> int:
     return int((np.asarray(conf) > thr).sum())
 
@@ -439,8 +453,8 @@ class _CameraWorker:
             t0 = time.perf_counter()
             try:
                 kp = self.detector.process(f)
-            except MocapError as e:
-                log.error("perception %s: %s", self.name, e)
+            except Exception as e:  # a stage fault never ends the daemon: report, go on
+                _stage_error(f"perception {self.name}", e)
                 kp = None
             kp = sanitize_keypoints(kp, min_conf)
             dt = time.perf_counter() - t0
@@ -764,8 +778,8 @@ class Pipeline:
                     kp3d = None
             if kp3d is None and good:
                 kp3d = self._lift_best(good, present, ts, seq)
-        except MocapError as e:
-            log.error("fusion: %s", e)
+        except Exception as e:
+            _stage_error("fusion", e)
             kp3d = None
         if kp3d is not None and not np.isfinite(kp3d.xyz_m[kp3d.conf > 0]).all():
             log.warning("fusion: non-finite 3D keypoints dropped")
@@ -858,8 +872,8 @@ class Pipeline:
                     self._pose_filter.reset()
                 try:
                     pose = self.fitter.fit(kp3d, self._fit_cameras(kp3d) or None)
-                except MocapError as e:
-                    log.error("fitting: %s", e)
+                except Exception as e:
+                    _stage_error("fitting", e)
                     pose = None
                 if pose is not None and not (pose.is_finite() and np.isfinite(pose.joints_m).all()):
                     log.warning("fitting: non-finite pose dropped")
@@ -893,7 +907,10 @@ class Pipeline:
                                                                          + st.get("fusion", 0.0)) * 1e-3
                 else:  # live: from capture (or from the read, for files with their own time)
                     e2e = (time.monotonic_ns() - item.trace.start_ns) * 1e-9
-                self._fanout.publish(out)
+                try:
+                    self._fanout.publish(out)
+                except Exception as e:
+                    _stage_error("sinks", e)
                 self.published += 1
                 self.metrics.e2e(e2e)
                 e2e_ms = e2e * 1e3
@@ -902,9 +919,15 @@ class Pipeline:
                     self._recorder.put("write_pose", out)
             self.results += 1
             if self.on_result is not None:
-                self.on_result(FrameResult(item.seq, item.timestamp_ns, item.views, kp3d, out, state,
+                self._call_on_result(FrameResult(item.seq, item.timestamp_ns, item.views, kp3d, out, state,
                                            dict(item.trace.stages_ms), e2e_ms))
         self._done.set()
+
+    def _call_on_result(self, r: FrameResult) -> None:
+        try:
+            self.on_result(r)
+        except Exception as e:
+            _stage_error("on_result", e)
 
     def _filter_pose(self, pose: BodyPose) -> BodyPose:
         vec = np.concatenate([pose.pose_aa.ravel(), pose.trans_m, [pose.scale]])

@@ -317,3 +317,20 @@ def test_pose_filter_smooths_and_keeps_joints_consistent():
     assert filt.pose_aa[0, 0] < raw.pose_aa[0, 0]  # the ramping root angle lags when filtered
     j = body.joints(filt.pose_aa.reshape(1, 72), filt.betas, filt.trans_m[None], filt.scale)[0]
     assert np.allclose(j, filt.joints_m)
+
+
+def test_a_stage_that_raises_does_not_stop_the_pipeline():
+    class Flaky(FakeFitter):
+        def fit(self, kp, cameras=None):
+            if kp.seq % 2:
+                raise ValueError("boom")
+            return super().fit(kp, cameras)
+
+    rig = FakeRig(fps=60, n_frames=20, file_time=True)
+    out = []
+    pipe = Pipeline(config(1), make_components(rig, [FakeSink(queue_len=100)], Flaky()), lossless=True,
+                    on_result=out.append)
+    pipe.start()
+    assert pipe.wait_done(5)
+    pipe.stop(2)
+    assert len(out) == 20 and sum(r.pose is not None for r in out) >= 10
