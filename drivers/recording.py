@@ -662,6 +662,14 @@ class Recording:
         return int(m["start_monotonic_ns"]) if "start_monotonic_ns" in m else None
 
 
+def read_calibration(path: str | Path) -> dict[str, CameraModel]:
+    """The first ``/calibration`` of a recording (the recorder writes it first), without
+    reading the rest of the file; ``{}`` when there is none."""
+    for m in iter_recording(path, topics={TOPIC_CALIBRATION}):
+        return decode_calibration(m.payload)
+    return {}
+
+
 def read_recording(path: str | Path, *, images: bool = True) -> Recording:
     """Read a whole recording (``images=False``: skip decoding frames). Tolerates a
     truncated file: replays up to the last whole chunk; see ``.report``.
@@ -709,4 +717,4 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
 
 
 __all__ = ["McapRecorder", "Recording", "RecordedMessage", "ScanReport", "SCHEMAS", "iter_recording",
-           "read_recording", "image_topic", "keypoints_topic", "depth_topic", "camera_info_topic"]
+           "read_recording", "read_calibration", "image_topic", "keypoints_topic", "depth_topic", "camera_info_topic"]

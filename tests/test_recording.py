@@ -18,7 +18,7 @@ from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.config import CameraConfig, RecordingConfig
 from mocapd.daemon.errors import RecordingError
 from mocapd.drivers.cameras import open_camera
-from mocapd.drivers.recording import SCHEMAS, McapRecorder, iter_recording, read_recording
+from mocapd.drivers.recording import SCHEMAS, McapRecorder, iter_recording, read_calibration, read_recording
 from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS, BodyPose, Keypoints2p5D, Keypoints3D
 
 RNG = np.random.default_rng(7)
@@ -81,8 +81,10 @@ def test_round_trip_every_topic(tmp_path, frames):
         err = np.abs(g.image_bgr.astype(int) - f.image_bgr.astype(int)).mean()
         assert err < 3.0                                         # JPEG q95
         assert np.allclose(g.depth_m, f.depth_m, atol=1e-3)      # 16-bit mm PNG
+    quick = read_calibration(path)
     for n, c in cams.items():
         assert np.array_equal(r.calibration[n].K, c.K) and np.array_equal(r.calibration[n].R, c.R)
+        assert np.array_equal(quick[n].K, c.K) and np.array_equal(quick[n].t, c.t)
     for a, b in zip(kps, r.keypoints["a"], strict=True):
         assert np.array_equal(a.uv_px, b.uv_px) and np.array_equal(a.world_m, b.world_m) and a.seq == b.seq
     for a, b in zip(k3, r.keypoints3d, strict=True):
