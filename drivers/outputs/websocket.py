@@ -91,6 +91,7 @@ class WebSocketSink(EventSink):
         self._ws_thread: threading.Thread | None = None
         self._clients: set[_Client] = set()
         self._stopped: asyncio.Future | None = None
+        self._closing = False
         self.rejected = 0
         self.client_skips = 0
         self.connections = 0
@@ -130,9 +131,11 @@ class WebSocketSink(EventSink):
         self.connections += 1
         try:
             await ws.send(hello_message())
-            while True:
+            while not self._closing:
                 await c.event.wait()
                 c.event.clear()
+                if self._closing:
+                    break
                 msg, c.latest = c.latest, None
                 if msg is not None:
                     await ws.send(msg)
@@ -157,6 +160,7 @@ class WebSocketSink(EventSink):
         except ImportError as e:
             raise DeviceNotAvailable("the websockets library is not installed") from e
         ready, err = threading.Event(), []
+        self._closing = False
         self._loop = asyncio.new_event_loop()
 
         def main():
@@ -180,7 +184,14 @@ class WebSocketSink(EventSink):
     def _close(self) -> None:
         loop, fut = self._loop, self._stopped
         if loop is not None and fut is not None:
-            loop.call_soon_threadsafe(lambda: fut.done() or fut.set_result(None))
+            def shutdown():
+                self._closing = True  # handlers leave their wait, the server then closes their connections
+                for c in self._clients:
+                    c.event.set()
+                if not fut.done():
+                    fut.set_result(None)
+
+            loop.call_soon_threadsafe(shutdown)
         if self._ws_thread is not None:
             self._ws_thread.join(3.0)
         if loop is not None and not loop.is_running():
