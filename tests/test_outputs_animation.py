@@ -349,3 +349,15 @@ def test_bvh_and_vmc_with_the_body_model(body, tmp_path):
         j = UNITY[name]
         if j:
             np.testing.assert_allclose(pos * [-1, 1, 1], 1.05 * (rest[j] - rest[SMPL_PARENTS[j]]), atol=1e-6)
+
+
+def test_websocket_stops_promptly_with_clients_connected():
+    from websockets.sync.client import connect
+
+    s = ws_sink()
+    with connect(f"ws://127.0.0.1:{s.port}/") as ws:
+        ws.recv(timeout=2)
+        assert wait_for(lambda: s.stats()["clients"] == 1)
+        t0 = time.monotonic()
+        s.stop(2.0)
+        assert time.monotonic() - t0 < 1.5 and not s.stats()["running"]
