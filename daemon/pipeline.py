@@ -228,7 +228,7 @@ class _RecorderThread:
     lossless: the producer waits. ``close`` drains within a time limit and
     closes the file (so it is complete and readable)."""
 
-    def __init__(self, recorder, lossless: bool, maxsize: int = 256):
+    def __init__(self, recorder, lossless: bool, maxsize: int = 32):
         import queue
 
         self.rec = recorder
@@ -995,8 +995,8 @@ class Pipeline:
                 t.join(max(min(0.3, end - time.monotonic()), 0.0))
             ok = False
         if self._fanout is not None:
-            try:
-                self._fanout.stop()
+            try:  # each sink eases to neutral / switches off within its share of the time left
+                self._fanout.stop(timeout=max(min(2.0, 0.6 * (end - time.monotonic())), 0.3))
             except Exception as e:
                 log.error("sinks: stop failed: %s", e)
                 ok = False

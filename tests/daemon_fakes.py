@@ -204,9 +204,9 @@ class FakeFanout:
         for s in self.sinks:
             s.submit(pose)
 
-    def stop(self):
+    def stop(self, timeout=2.0):
         for s in self.sinks:
-            s.stop(1.0)
+            s.stop(timeout)
 
     def estop(self, latched=True):
         self.estops.append(latched)
