@@ -44,6 +44,19 @@ class FakeV4L2World:
         self.devices[key] = d
         return d
 
+    def present(self, device) -> bool:
+        """The fake's answer to ``cv2_capture.device_present``: the node exists while plugged."""
+        d = self.devices.get(device)
+        return d is not None and d.plugged
+
+    def install(self, monkeypatch) -> FakeV4L2World:
+        """Replace the OpenCV seam (``VideoCapture`` and the device-node check)."""
+        from mocapd.drivers.cameras import cv2_capture
+
+        monkeypatch.setattr(cv2_capture, "VideoCapture", self.capture_class())
+        monkeypatch.setattr(cv2_capture, "device_present", self.present)
+        return self
+
     def capture_class(self):
         world = self
 
@@ -195,18 +208,29 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
             return list(world.dist)
 
     class DeviceInfo:
-        def __init__(self, name=""):
+        def __init__(self, name="", device_id=""):
             self.name = name
+            self.deviceId = device_id
+
+        def getDeviceId(self):
+            return self.deviceId
 
     dai.DeviceInfo = DeviceInfo
 
     class Device:
         def __init__(self, *args):
+            time.sleep(0.01)
             if not world.plugged:
                 raise RuntimeError("No available devices")
             if args and isinstance(args[0], str) and args[0] not in (world.mxid, ""):
                 raise RuntimeError(f"Cannot find device with id {args[0]}")
+            if args and isinstance(args[0], DeviceInfo) and args[0].deviceId != world.mxid:
+                raise RuntimeError(f"Cannot find device with id {args[0].deviceId}")
             self._closed = False
+
+        @staticmethod
+        def getAllAvailableDevices():
+            return [DeviceInfo("1.3", world.mxid)] if world.plugged else []
 
         def readCalibration(self):
             return CalibrationHandler()

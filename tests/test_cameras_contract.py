@@ -20,7 +20,7 @@ import pytest
 from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.config import CameraConfig
 from mocapd.daemon.errors import DeviceError
-from mocapd.drivers.cameras import KINDS, CameraSource, cv2_capture, open_camera, sync_timelines
+from mocapd.drivers.cameras import KINDS, CameraSource, open_camera, sync_timelines
 from mocapd.drivers.frame import Frame
 from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai
 
@@ -78,9 +78,8 @@ def source_cfg(request, tmp_path, monkeypatch):
     base = dict(name="cam", width=W, height=H, fps=FPS, read_timeout_s=1.0, open_timeout_s=1.0,
                 reconnect_max_s=0.2)
     if kind == "v4l2":
-        world = FakeV4L2World()
+        world = FakeV4L2World().install(monkeypatch)
         world.add(0, width=W, height=H, fps=FPS)
-        monkeypatch.setattr(cv2_capture, "VideoCapture", world.capture_class())
         return CameraConfig(kind="v4l2", device=0, **base)
     if kind == "v4l2-real":
         dev = os.environ["MOCAPD_TEST_V4L2"]

@@ -15,15 +15,13 @@ import pytest
 
 from mocapd.daemon.config import CameraConfig
 from mocapd.daemon.errors import DeviceError, DeviceNotAvailable
-from mocapd.drivers.cameras import cv2_capture, open_camera
+from mocapd.drivers.cameras import open_camera
 from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai
 
 
 @pytest.fixture
 def v4l2_world(monkeypatch):
-    world = FakeV4L2World()
-    monkeypatch.setattr(cv2_capture, "VideoCapture", world.capture_class())
-    return world
+    return FakeV4L2World().install(monkeypatch)
 
 
 @pytest.fixture

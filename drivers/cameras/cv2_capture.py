@@ -7,6 +7,7 @@ API directly.
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -54,6 +55,19 @@ class Capture:
         self._cap.release()
 
 
+def device_node(device: str | int) -> Path:
+    """The device node of an index or path (``0`` → ``/dev/video0``)."""
+    return Path(device) if isinstance(device, str) else Path(f"/dev/video{device}")
+
+
+def device_present(device: str | int) -> bool:
+    """Whether the device node exists (it vanishes on unplug). Off Linux an index is
+    left to OpenCV. Replaced by tests together with :data:`VideoCapture`."""
+    if isinstance(device, int) and not sys.platform.startswith("linux"):
+        return True
+    return device_node(device).exists()
+
+
 def open_device(device: str | int, *, width: int, height: int, fps: float, fourcc: str,
                 read_timeout_s: float, open_timeout_s: float) -> Capture:
     """Open a V4L2 device (index or path such as ``/dev/v4l/by-id/...``) with MJPG
@@ -63,8 +77,9 @@ def open_device(device: str | int, *, width: int, height: int, fps: float, fourc
     if isinstance(device, str) and device.isdigit():
         device = int(device)
     what = f"v4l2 {device}"
-    if isinstance(device, str) and not Path(device).exists():
-        raise DeviceNotAvailable(f"{what}: no such device")
+    if not device_present(device):
+        # checked before OpenCV, which would print a warning on every reconnect attempt
+        raise DeviceNotAvailable(f"{what}: no such device ({device_node(device)})")
     params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(open_timeout_s * 1000),
               cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(read_timeout_s * 1000)]
     try:

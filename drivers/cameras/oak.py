@@ -69,10 +69,20 @@ class OakCamera(CameraSource):
     def _open_internal(self) -> None:
         dai = self._dai = _import_depthai()
         c = self.cfg
+        want = None if c.device in (None, "") else str(c.device)
         try:
-            self._device = dai.Device(str(c.device)) if c.device not in (None, "") else dai.Device()
+            if want is not None and "." in want:       # a PoE device by IP: no discovery list
+                self._device = dai.Device(want)
+            else:
+                # discovery is quick; dai.Device() itself would search for ~10 s, past open_timeout_s
+                found = [d for d in dai.Device.getAllAvailableDevices()
+                         if want is None or want in (d.getDeviceId(), d.name)]
+                if not found:
+                    raise DeviceNotAvailable(f"oak {want or '(any)'}: no such device available "
+                                             f"(unplugged, or in use by another process)")
+                self._device = dai.Device(found[0])
         except RuntimeError as e:
-            raise DeviceNotAvailable(f"oak {c.device or '(any)'}: {e}") from e
+            raise DeviceNotAvailable(f"oak {want or '(any)'}: {e}") from e
         try:
             self._build(dai)
         except RuntimeError as e:
