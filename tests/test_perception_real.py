@@ -241,3 +241,21 @@ def test_lift_accepts_keypoints_from_the_model(demo_run):
     k3 = lift(k, cam)
     assert k3.frame == "camera:cam03" and np.isfinite(k3.xyz_m).all()
     assert 1.5 < k3.xyz_m[PELVIS, 2] < 10
+
+
+def test_keypoints_verb_reads_an_image_folder_without_calibration(pose2sim_demo, tmp_path):
+    from mocapd.daemon.cli import main
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    width = 0
+    for i, img in enumerate(_frames(pose2sim_demo / "videos" / "cam04.mp4", 3)):
+        width = img.shape[1]  # cam03/04 are 1088 px wide, cam01/02 1080
+        cv2.imwrite(str(folder / f"f{i:03d}.jpg"), img)
+    out = tmp_path / "kp.npz"
+    assert main(["keypoints", str(folder), "--out", str(out), "--hfov", "60", "--fps", "60"]) == 0
+    z = np.load(out)
+    assert z["kp2d"].shape == (3, 26, 2) and z["found"].all()
+    assert z["timestamps_ns"].tolist() == [0, 16_666_667, 33_333_333]
+    assert z["K"][0, 0] == pytest.approx(0.5 * width / np.tan(np.deg2rad(30)))
+    assert tuple(z["size_wh"]) == (width, 1920)
