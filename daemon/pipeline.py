@@ -224,16 +224,21 @@ def _n_good(conf: np.ndarray, thr: float) -> int:
 class _RecorderThread:
     """Feeds an McapRecorder from a bounded queue on its own thread.
 
-    Live: a full queue drops the new item and counts it (reported in stats);
-    lossless: the producer waits. ``close`` drains within a time limit and
-    closes the file (so it is complete and readable)."""
+    The queue holds at most ``max_frames`` images and ``max_small`` other
+    records (keypoints, poses). Live: an item that does not fit is dropped and
+    counted (reported in stats); lossless: the producer waits. ``close``
+    drains within a time limit and closes the file (complete and readable)."""
 
-    def __init__(self, recorder, lossless: bool, maxsize: int = 32):
-        import queue
+    def __init__(self, recorder, lossless: bool, max_frames: int = 32, max_small: int = 2048):
+        import collections
 
         self.rec = recorder
         self.lossless = lossless
-        self.q: queue.Queue = queue.Queue(maxsize=maxsize)
+        self.limits = {True: max_frames, False: max_small}
+        self.count = {True: 0, False: 0}
+        self.q: collections.deque = collections.deque()
+        self.cv = threading.Condition()
+        self.closing = False
         self.drops = 0
         self.errors = 0
         self.written = 0
@@ -241,37 +246,48 @@ class _RecorderThread:
         self._t.start()
 
     def put(self, kind: str, *args) -> None:
-        import queue
-
-        if self.lossless:
-            self.q.put((kind, args))
-            return
-        try:
-            self.q.put_nowait((kind, args))
-        except queue.Full:
-            self.drops += 1
+        big = kind == "write_frame"
+        with self.cv:
+            if self.lossless:
+                self.cv.wait_for(lambda: self.count[big] < self.limits[big] or self.closing)
+            elif self.count[big] >= self.limits[big]:
+                self.drops += 1
+                return
+            if self.closing:
+                return
+            self.q.append((kind, args))
+            self.count[big] += 1
+            self.cv.notify_all()
 
     def _run(self) -> None:
         while True:
-            kind, args = self.q.get()
-            if kind == "_stop":
-                return
+            with self.cv:
+                self.cv.wait_for(lambda: self.q or self.closing)
+                if not self.q:
+                    return
+                kind, args = self.q.popleft()
+                self.count[kind == "write_frame"] -= 1
+                self.cv.notify_all()
             try:
                 getattr(self.rec, kind)(*args)
                 self.written += 1
             except Exception as e:  # a failing recorder must not stop capture
                 self.errors += 1
-                if self.errors <= 3:
-                    log.error("recording: %s failed: %s", kind, e)
+                _stage_error("recording", e)
 
     def close(self, timeout: float) -> bool:
-        end = time.monotonic() + timeout
-        try:
-            self.q.put(("_stop", ()), timeout=max(timeout, 0.01))
-        except Exception:
-            pass
-        self._t.join(max(end - time.monotonic(), 0.01))
+        with self.cv:
+            self.closing = True
+            self.cv.notify_all()
+        self._t.join(max(timeout, 0.01))
         ok = not self._t.is_alive()
+        if not ok:  # out of time: drop the rest, let the current write finish, then close
+            with self.cv:
+                log.error("recording: %d queued records not written in time", len(self.q))
+                self.drops += len(self.q)
+                self.q.clear()
+                self.cv.notify_all()
+            self._t.join(1.0)
         try:
             self.rec.close()
         except Exception as e:
