@@ -192,6 +192,9 @@ class OutputConfig(Section):
     static_signals: dict[str, float] = Field({}, description="dbc: fixed values of the message's other signals")
     goal_address: int = Field(116, ge=0, lt=65536, description="dynamixel: Goal Position address (X series 116)")
     torque_address: int = Field(64, ge=0, lt=65536, description="dynamixel: Torque Enable address (X series 64)")
+    profile_velocity_address: int | None = Field(
+        112, ge=0, lt=65536, description="dynamixel: Profile Velocity address (X series 112; 0.229 rpm units), set "
+        "from max_speed at start as a second, on-device speed limit (unset = not written)")
     counts_per_turn: int = Field(4096, gt=0, description="dynamixel: position counts per turn (X series 4096)")
     group_time_ms: int | None = Field(None, gt=0, description="ssc32: T of each group move (default: one command period)")
     mit_kp: float = Field(20.0, ge=0, description="cubemars: position gain kp of the MIT command")

@@ -34,13 +34,19 @@ def drain(sink) -> bytes:
 
 
 # ----------------------------------------------------------- own decoders
-def decode_compact(data: bytes) -> list[dict[int, float]]:
-    """Maestro compact Set Target frames → per-frame {channel: us} (independent of the encoder)."""
+def decode_compact(data: bytes, speeds: dict | None = None) -> list[dict[int, float]]:
+    """Maestro compact Set Target frames → per-frame {channel: us} (independent of the encoder).
+
+    Set Speed commands (0x87) are collected into ``speeds`` {channel: speed} when given."""
     frames, cur = [], {}
     assert len(data) % 4 == 0
     for i in range(0, len(data), 4):
         cmd, ch, lo, hi = data[i:i + 4]
-        assert cmd == 0x84 and lo < 128 and hi < 128
+        assert cmd in (0x84, 0x87) and lo < 128 and hi < 128
+        if cmd == 0x87:
+            assert speeds is not None, "unexpected Set Speed"
+            speeds[ch] = (hi << 7) | lo
+            continue
         if ch in cur:
             frames.append(cur)
             cur = {}
@@ -77,9 +83,11 @@ def test_maestro_sink_bytes_within_limits_and_ramp_from_neutral():
     s = hw_sink("maestro", 4, ramp_s=0.5)
     lo, hi = s.retarget.lo, s.retarget.hi
     t = 0.0
-    s._tick(t)  # connects, first command = neutral
-    frames = decode_compact(drain(s))
+    s._tick(t)  # connects: Set Speed per channel (on-device slew limit), first command = neutral
+    speeds = {}
+    frames = decode_compact(drain(s), speeds)
     assert frames == [{c.index: c.neutral for c in s.cfg.channels}]
+    assert speeds == {c.index: int(c.max_speed * 0.04) for c in s.cfg.channels}
     pose = make_pose(np.full((24, 3), 0.6))
     prev = np.array([frames[0][c.index] for c in s.cfg.channels])
     for _ in range(100):
@@ -93,7 +101,7 @@ def test_maestro_sink_bytes_within_limits_and_ramp_from_neutral():
         prev = us
     want = np.clip(s.retarget.commands(pose.pose_aa), lo, hi)
     np.testing.assert_allclose(prev, want, atol=0.25)
-    assert s.stats()["commands_sent"] == 101 and s.stats()["bytes_sent"] == 101 * 16
+    assert s.stats()["commands_sent"] == 101 and s.stats()["bytes_sent"] == 4 * 4 + 101 * 16  # + Set Speed
 
 
 poses = st.lists(
@@ -116,7 +124,7 @@ def test_property_bytes_on_loop_decode_within_limits_and_slew(seq):
     lo, hi, sp = s.retarget.lo, s.retarget.hi, s.retarget.max_speed
     t = 0.0
     s._tick(t)
-    (f0,) = decode_compact(drain(s))
+    (f0,) = decode_compact(drain(s), {})
     prev = np.array([f0[c.index] for c in s.cfg.channels])
     for dt, vals, tracking in seq:
         t += dt
@@ -153,7 +161,7 @@ def test_maestro_estop_stops_pulses_and_latches():
     s.latch.clear()
     t += 0.01
     s._tick(t)
-    (f,) = decode_compact(drain(s))
+    (f,) = decode_compact(drain(s), {})  # re-enabled (Set Speed again), then targets
     assert all(c.min <= f[c.index] <= c.max for c in s.cfg.channels)
     assert s.stats()["estop"] is False and s.safe_offs == 1
 
@@ -190,11 +198,15 @@ def test_dynamixel_torque_on_sync_write_and_torque_off_on_stop():
     real_close()
     pkts = split_dxl(bytes(got))
     ids = [c.index for c in chans]
-    first, last = pkts[0], pkts[-1]
+    vel, first, last = pkts[0], pkts[1], pkts[-1]
+    assert vel[:2] == (0xFE, 0x83) and vel[2][:4] == bytes([112, 0, 4, 0])  # Profile Velocity first
+    for k, c in enumerate(chans):
+        assert vel[2][4 + 5 * k] == c.index
+        assert int.from_bytes(vel[2][5 + 5 * k:9 + 5 * k], "little") == int(c.max_speed / 1.374)
     assert first[:2] == (0xFE, 0x83) and first[2][:4] == bytes([64, 0, 1, 0])
     assert list(first[2][4:]) == [v for i in ids for v in (i, 1)]  # torque enable
     assert last[:2] == (0xFE, 0x83) and list(last[2][4:]) == [v for i in ids for v in (i, 0)]  # disable
-    goals = [p for p in pkts[1:-1]]
+    goals = [p for p in pkts[2:-1]]
     assert goals and all(p[2][:4] == bytes([116, 0, 4, 0]) for p in goals)
     for p in goals:
         d = p[2][4:]
@@ -240,7 +252,7 @@ def test_port_loss_is_reported_and_retried_with_backoff():
     t += 5.0
     s._tick(t)
     assert s.connected and s.stats()["reconnects"] == 1
-    assert decode_compact(drain(s)) == [{c.index: c.neutral for c in s.cfg.channels}]  # restarts at neutral
+    assert decode_compact(drain(s), {}) == [{c.index: c.neutral for c in s.cfg.channels}]  # restarts at neutral
 
 
 def test_other_sinks_carry_on_while_one_port_is_lost():
@@ -383,6 +395,8 @@ def test_24_channels_at_100hz_fit_their_links():
     s = hw_sink("maestro", 24, chans=[c.model_copy(update={"index": i}) for i, c in
                                       enumerate(channels("maestro", 24))])
     s._tick(0.0)
+    drain(s)  # connect: Set Speed once
+    s._tick(0.01)
     assert len(drain(s)) == table["maestro"].units_per_frame == 96
     assert table["maestro"].fits  # compact at 115200 (USB CDC is faster still)
     assert table["odrive"].fits and table["cubemars"].fits  # 1 Mbit/s
@@ -435,7 +449,8 @@ def test_reconnect_under_estop_keeps_torque_off():
     s.latch.clear()
     s._tick(0.02)
     pkts = split_dxl(drain(s))
-    assert list(pkts[0][2][4:]) == [1, 1, 2, 1] and pkts[1][2][:2] == bytes([116, 0])  # enable, then goals
+    assert pkts[0][2][:2] == bytes([112, 0])  # profile velocity, torque enable, then goals
+    assert list(pkts[1][2][4:]) == [1, 1, 2, 1] and pkts[2][2][:2] == bytes([116, 0])
     s.driver.close()
 
 
@@ -467,3 +482,15 @@ def test_limits_the_wire_cannot_carry_are_config_errors(kind, update):
     cfg = OutputConfig(kind=kind, port="loop://" if kind != "odrive" else "v", interface="virtual", channels=chans)
     with pytest.raises(ConfigError, match="cannot be sent"):
         build_sinks([cfg])
+
+
+def test_maestro_set_speed_from_max_speed_matches_doc_vector():
+    ch = channels("maestro", 1)[0].model_copy(update={"index": 5, "max_speed": 3500.0})  # 3500 us/s = speed 140
+    s = hw_sink("maestro", chans=[ch])
+    s._tick(0.0)
+    assert drain(s)[:4] == bytes.fromhex("87 05 0C 01")
+    p = hw_sink("maestro", chans=[ch], protocol="pololu")
+    p._tick(0.0)
+    assert drain(p)[:7] == bytes.fromhex("AA AA 0C 07 05 0C 01")  # auto-baud byte, then the Pololu form
+    s.driver.close()
+    p.driver.close()

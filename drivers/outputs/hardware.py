@@ -5,9 +5,9 @@ and knows its kind's start / safe-off sequences:
 
 | kind      | unit  | enable (start, reconnect, e-stop clear) | safe off (stop, e-stop)      |
 | --------- | ----- | --------------------------------------- | ---------------------------- |
-| maestro   | us    | —                                       | target 0 = no pulses (limp)  |
+| maestro   | us    | Set Speed from max_speed                | target 0 = no pulses (limp)  |
 | ssc32     | us    | —                                       | ``#<ch>P0`` (pulses off)     |
-| dynamixel | deg/rad/turns | Sync Write Torque Enable = 1    | Sync Write Torque Enable = 0 |
+| dynamixel | deg/rad/turns | Profile Velocity, Torque Enable = 1 | Sync Write Torque Enable = 0 |
 | odrive    | turns | Set_Axis_State CLOSED_LOOP (8)          | Set_Axis_State IDLE (1)      |
 | cubemars  | rad   | enter MIT motor mode                    | exit motor mode              |
 | dbc       | any   | —                                       | — (last safe value stays)    |
@@ -229,6 +229,17 @@ class MaestroDriver(Driver):
         if (self.cfg.protocol or "compact") == "pololu":
             self.link.write(bytes([maestro.POLOLU_START]))  # lets a UART in auto-baud mode lock on
 
+    def enable(self):
+        """Set Speed per channel from max_speed: the Maestro then limits the slew itself as well
+        (units of 0.25 us per 10 ms, so speed = max_speed [us/s] * 0.04)."""
+        proto = self.cfg.protocol or "compact"
+        for c in self.channels:
+            v = min(max(1, int(math.floor(c.max_speed * 0.04))), maestro.MAX_QUARTER_US)
+            cmd = maestro.set_speed(c.index, v)
+            if proto == "pololu":
+                cmd = bytes([maestro.POLOLU_START, self.cfg.device_number & 0x7F, cmd[0] & 0x7F]) + cmd[1:]
+            self.link.write(cmd)
+
     def safe_off(self):
         zeros = np.zeros(len(self.channels), dtype=np.int64)
         self.link.write(maestro.encode_targets(self.cfg.protocol or "compact", self.index, zeros,
@@ -260,6 +271,14 @@ class DynamixelDriver(Driver):
                                              self.cfg.goal_address)
 
     def enable(self):
+        """Profile Velocity from max_speed (on-device speed limit), then Torque Enable."""
+        if self.cfg.profile_velocity_address is not None:
+            per_s = {"deg": 1.0, "rad": 180.0 / math.pi, "turns": 360.0}
+            # X series: 0.229 rpm per unit = 1.374 deg/s; 0 would mean "no limit", so at least 1
+            vel = {int(i): max(1, int(c.max_speed * per_s[c.unit] / 1.374))
+                   for i, c in zip(self.index, self.channels, strict=True)}
+            self.link.write(dynamixel.sync_write(self.cfg.profile_velocity_address, 4,
+                                                 {i: v.to_bytes(4, "little") for i, v in vel.items()}))
         self.link.write(dynamixel.sync_torque(self.index.tolist(), True, self.cfg.torque_address))
 
     def safe_off(self):
