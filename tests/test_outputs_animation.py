@@ -361,3 +361,19 @@ def test_websocket_stops_promptly_with_clients_connected():
         t0 = time.monotonic()
         s.stop(2.0)
         assert time.monotonic() - t0 < 1.5 and not s.stats()["running"]
+
+
+def test_vmc_camera_frame_poses_are_turned_y_up():
+    from mocapd.drivers.outputs.vmc import vmc_bones
+
+    aa = random_pose_aa(np.random.default_rng(4))
+    world = make_pose(aa, trans=(0.1, 0.2, 3.0))
+    C = np.diag([1.0, -1.0, -1.0])  # OpenCV camera (y down, z forward) -> y up
+    cam_aa = aa.copy()
+    cam_aa[0] = Rotation.from_matrix(C @ Rotation.from_rotvec(aa[0]).as_matrix()).as_rotvec()
+    cam = make_pose(cam_aa, trans=(0.1, -0.2, -3.0), frame="camera:cam0")
+    cam = type(cam)(**{**{f: getattr(cam, f) for f in cam.__slots__}, "joints_m": world.joints_m @ C.T})
+    for (n1, p1, q1), (n2, p2, q2) in zip(vmc_bones(world), vmc_bones(cam), strict=True):
+        assert n1 == n2
+        np.testing.assert_allclose(p1, p2, atol=1e-9)
+        np.testing.assert_allclose(Rotation.from_quat(q1).as_matrix(), Rotation.from_quat(q2).as_matrix(), atol=1e-9)
