@@ -1,0 +1,42 @@
+"""The three terms of the A-NeRF objective (paper Eq. 2)."""
+
+from __future__ import annotations
+
+import torch
+
+
+def photometric_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean absolute colour error over rays and channels."""
+    return (pred - target).abs().mean()
+
+
+def pose_regulariser(rot6d: torch.Tensor, rot6d_init: torch.Tensor, eps: float = 0.01) -> torch.Tensor:
+    """d(θ − θ̂) = Σ_joints max(‖Δ6D‖² − ε, 0), root rotation excluded, mean over frames.
+
+    rot6d, rot6d_init: (T, J, 6). Changes up to ε (squared 6D distance) are free:
+    the realtime estimate is trusted only that far."""
+    d2 = ((rot6d[:, 1:] - rot6d_init[:, 1:]) ** 2).sum(-1)
+    return torch.clamp(d2 - eps, min=0.0).sum(-1).mean()
+
+
+def acceleration_prior(x: torch.Tensor, detach_neighbours: bool = True) -> torch.Tensor:
+    """‖x_{k+1} − 2 x_k + x_{k−1}‖² over consecutive frames, mean over frames.
+
+    x: (T, ...) per-frame quantity (6D rotations, joint positions). With
+    ``detach_neighbours`` only the middle frame receives the gradient (as the
+    reference does), so a noisy frame is pulled toward its neighbours rather
+    than the neighbours toward it. Zero when T < 3."""
+    if x.shape[0] < 3:
+        return x.sum() * 0.0
+    prev, mid, nxt = x[:-2], x[1:-1], x[2:]
+    if detach_neighbours:
+        prev, nxt = prev.detach(), nxt.detach()
+    acc = nxt - 2 * mid + prev
+    return (acc.reshape(acc.shape[0], -1) ** 2).sum(-1).mean()
+
+
+def psnr(mse: float) -> float:
+    """Peak signal-to-noise ratio in dB for colours in [0, 1]."""
+    import math
+
+    return float("inf") if mse <= 0 else -10.0 * math.log10(mse)
