@@ -35,10 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mocapd.fitting.rotations import rotvec_to_rotmat
 from mocapd.fitting.types import N_JOINTS, N_KP
 
-__all__ = ["Kinematics", "ShapeState", "FKState", "right_jacobian"]
+__all__ = ["Kinematics", "ShapeState", "FKState", "right_jacobian", "exp_and_right_jacobian"]
 
 _EYE3 = np.eye(3)
 
@@ -59,16 +58,38 @@ def right_jacobian(theta: np.ndarray) -> np.ndarray:
     return _EYE3 - a[:, None, None] * K + b[:, None, None] * (K @ K)
 
 
+def exp_and_right_jacobian(theta: np.ndarray, jac: bool = True):
+    """Rotation vectors (n, 3) -> (R (n, 3, 3), Jr (n, 3, 3) | None), sharing K and K^2.
+
+    ``R = I + sin(t)/t K + (1 - cos t)/t^2 K^2`` (same as ``rotations.rotvec_to_rotmat``,
+    fused here with the right Jacobian for the hot path); Taylor below 1e-4 rad.
+    """
+    t2 = np.einsum("ni,ni->n", theta, theta)
+    t = np.sqrt(t2)
+    small = t < 1e-4
+    ts = np.where(small, 1.0, t)
+    sn, cs = np.sin(ts), np.cos(ts)
+    a = np.where(small, 1.0 - t2 / 6.0, sn / ts)
+    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - cs) / (ts * ts))
+    K = _skew(theta)
+    K2 = K @ K
+    R = _EYE3 + a[:, None, None] * K + b[:, None, None] * K2
+    if not jac:
+        return R, None
+    c = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - sn) / (ts * ts * ts))
+    return R, _EYE3 - b[:, None, None] * K + c[:, None, None] * K2
+
+
+_SKEW_IDX = np.array([2, 1, 2, 0, 1, 0])  # components of v placed at flat 1, 2, 3, 5, 6, 7
+_SKEW_POS = np.array([1, 2, 3, 5, 6, 7])
+_SKEW_SGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+
+
 def _skew(v: np.ndarray) -> np.ndarray:
     """(n, 3) -> (n, 3, 3) cross-product matrices (flat-index fill, faster than stacking)."""
     n = v.shape[0]
     S = np.zeros((n, 9))
-    S[:, 1] = -v[:, 2]
-    S[:, 2] = v[:, 1]
-    S[:, 3] = v[:, 2]
-    S[:, 5] = -v[:, 0]
-    S[:, 6] = -v[:, 1]
-    S[:, 7] = v[:, 0]
+    S[:, _SKEW_POS] = v[:, _SKEW_IDX] * _SKEW_SGN
     return S.reshape(n, 3, 3)
 
 
@@ -120,6 +141,12 @@ class Kinematics:
         for j in range(1, N_JOINTS):
             depth[j] = depth[par[j]] + 1
         self.levels = [np.nonzero(depth == d)[0] for d in range(1, depth.max() + 1)]
+        # joints re-ordered by depth so that each level is a contiguous slice
+        self._perm = np.argsort(depth, kind="stable")
+        self._inv = np.argsort(self._perm)
+        self._ppos = self._inv[np.where(par < 0, 0, par)][self._perm]  # parent's slot
+        bounds = np.searchsorted(depth[self._perm], np.arange(depth.max() + 2))
+        self._slices = [(int(bounds[d]), int(bounds[d + 1])) for d in range(1, depth.max() + 1)]
         anc = np.zeros((N_JOINTS, N_JOINTS))
         for j in range(N_JOINTS):
             a = j
@@ -150,6 +177,11 @@ class Kinematics:
         self.combo_k = np.array([k for k, _ in combos], dtype=np.int64)
         self.combo_a = np.array([a for _, a in combos], dtype=np.int64)
         self.combo_c = M @ self.c  # (KA,)
+        # flat positions of the combos' 3x3 blocks in J_theta (26*3, 72): row 3k+i, col 3a+c
+        ii = np.arange(3)
+        rows_ = 3 * self.combo_k[:, None, None] + ii[None, :, None]
+        cols_ = 3 * self.combo_a[:, None, None] + ii[None, None, :]
+        self._jflat = (rows_ * (N_JOINTS * 3) + cols_).ravel()
         self._rest_shape = self.shape(None)
 
     # ------------------------------------------------------------------ shape
@@ -177,19 +209,19 @@ class Kinematics:
     # ---------------------------------------------------------------- forward
     def chain(self, R: np.ndarray) -> np.ndarray:
         """Local rotations (24, 3, 3) -> global rotations (24, 3, 3)."""
-        G = np.empty_like(R)
-        G[0] = R[0]
-        par = self.parents
-        for lv in self.levels:
-            G[lv] = G[par[lv]] @ R[lv]
-        return G
+        Rp = R[self._perm]
+        Gp = Rp.copy()  # slot 0 (root): G = R
+        pp = self._ppos
+        for a, b in self._slices:
+            np.matmul(Gp[pp[a:b]], Rp[a:b], out=Gp[a:b])
+        return Gp[self._inv]
 
     def forward(self, theta: np.ndarray, shape: ShapeState | None = None, jac: bool = False,
                 jac_beta: bool = False) -> FKState:  # fmt: skip
         """Keypoints (and Jacobians) for local axis-angle ``theta`` (24, 3)."""
         s = shape or self._rest_shape
         theta = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
-        R = rotvec_to_rotmat(theta)
+        R, Jr = exp_and_right_jacobian(theta, jac)
         G = self.chain(R)
         Gpar = G[self.par_or_root].copy()
         Gpar[0] = _EYE3
@@ -205,11 +237,11 @@ class Kinematics:
         if jac:
             ca = self.combo_a
             lever = self.combo_sum @ term - self.combo_c[:, None] * g[ca]  # (KA, 3)
-            Mw = G @ right_jacobian(theta)  # (24, 3, 3): dtheta -> world rotation vector
+            Mw = G @ Jr  # (24, 3, 3): dtheta -> world rotation vector
             Jc = -_skew(lever) @ Mw[ca]  # (KA, 3, 3)
-            J4 = np.zeros((N_KP, N_JOINTS, 3, 3))
-            J4[self.combo_k, ca] = Jc
-            st.J_theta = J4.transpose(0, 2, 1, 3).reshape(N_KP, 3, N_JOINTS * 3)
+            Jt = np.zeros(N_KP * 3 * N_JOINTS * 3)
+            Jt[self._jflat] = Jc.ravel()
+            st.J_theta = Jt.reshape(N_KP, 3, N_JOINTS * 3)
         if jac_beta:
             X = Gpar @ self.dO  # (24, 3, B)
             dg = np.einsum("ja,acb->jcb", self.anc, X)

@@ -210,21 +210,70 @@ class PosePrior:
         self.lo = np.take_along_axis(lo[self.joints], perm, 1)  # (n, 3) in (twist, s1, s2)
         self.hi = np.take_along_axis(hi[self.joints], perm, 1)
         self.n_res = 5 * self.joints.size
+        nj0 = self.joints.size
+        self._fperm = (3 * np.arange(nj0)[:, None] + perm).ravel()
+        amin = np.deg2rad(1.0)
+        self._A1p, self._A1n = np.maximum(self.hi[:, 1], amin), np.maximum(-self.lo[:, 1], amin)
+        self._A2p, self._A2n = np.maximum(self.hi[:, 2], amin), np.maximum(-self.lo[:, 2], amin)
+        self._H_rest = np.broadcast_to(self.w_rest * np.eye(3), (nj0, 3, 3)).copy()
         nj = self.joints.size
         # Jacobian layout: rows 5 per joint (twist, swing, rest x/y/z), cols theta (72)
         self._rows = (5 * np.arange(nj)[:, None, None] + np.arange(5)[None, :, None]).repeat(3, 2)
         self._cols = (3 * self.joints[:, None, None] + np.arange(3)[None, None, :]).repeat(5, 1)
 
-    def residual_blocks(self, theta_sel, jac: bool = False):
-        """Residuals per limited joint: theta_sel (23, 3) (joints 1..23) ->
-        (r (23, 5) = twist, swing, rest x/y/z; J (23, 5, 3) = dr/dtheta_j | None)."""
+    def normal_terms(self, theta):
+        """Gauss-Newton terms of L_pose at theta (24, 3) (the hot path of the refinement):
+        ``(cost, g (24, 3) = J^T r, H (n, 3, 3) = J^T J per limited joint)``.
+
+        The swing-twist Jacobian is only evaluated for joints beyond a limit; inside
+        the limits only the pull to rest acts (constant H)."""
+        th = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)[self.joints]
+        n = th.shape[0]
+        phi2 = np.einsum("ni,ni->n", th, th)
+        phi = np.sqrt(phi2)
+        k = np.where(
+            phi < 1e-4, 0.5 - phi2 / 48.0, np.sin(0.5 * phi) / np.where(phi < 1e-4, 1.0, phi)
+        )
+        w = np.cos(0.5 * phi)
+        k = np.where(w < 0, -k, k)
+        w = np.abs(w)
+        vp = (th * k[:, None]).ravel()[self._fperm].reshape(n, 3)
+        p, a1, a2 = vp[:, 0], vp[:, 1], vp[:, 2]
+        tau = 2.0 * np.arctan2(p, w)
+        m = np.sqrt(a1 * a1 + a2 * a2)
+        nn = np.sqrt(p * p + w * w)
+        ms = m < 1e-6
+        f = np.where(ms, 2.0 / (nn * nn), 2.0 * np.arctan2(m, nn) / np.where(ms, 1.0, m * nn))
+        s1 = f * (w * a1 - p * a2)
+        s2 = f * (w * a2 + p * a1)
+        r_tw = np.maximum(tau - self.hi[:, 0], 0.0) + np.minimum(tau - self.lo[:, 0], 0.0)
+        z1 = s1 / np.where(s1 >= 0, self._A1p, self._A1n)
+        z2 = s2 / np.where(s2 >= 0, self._A2p, self._A2n)
+        r_sw = np.maximum(np.sqrt(z1 * z1 + z2 * z2) - 1.0, 0.0)
+        cost = self.w_limit * float(r_tw @ r_tw + r_sw @ r_sw) + self.w_rest * float(phi2.sum())
+        g = np.zeros((N_JOINTS, 3))
+        g[self.joints] = self.w_rest * th
+        act = np.nonzero((r_tw != 0.0) | (r_sw > 0.0))[0]
+        if act.size == 0:
+            return cost, g, self._H_rest
+        r, blk = self.residual_blocks(th[act], jac=True, rows=act)
+        H = self._H_rest.copy()
+        H[act] = np.einsum("nri,nrj->nij", blk[:, :2], blk[:, :2]) + self.w_rest * np.eye(3)
+        g[self.joints[act]] += np.einsum("nri,nr->ni", blk[:, :2], r[:, :2])
+        return cost, g, H
+
+    def residual_blocks(self, theta_sel, jac: bool = False, rows=None):
+        """Residuals per limited joint: theta_sel (23, 3) (joints 1..23, or the subset
+        ``rows`` of them) -> (r (n, 5) = twist, swing, rest x/y/z; J (n, 5, 3) | None)."""
         th = np.asarray(theta_sel, dtype=np.float64)
-        P, dP = swing_twist_params(th, self.axis, jac)
+        sel = slice(None) if rows is None else rows
+        P, dP = swing_twist_params(th, self.axis[sel], jac)
         sl, sr = np.sqrt(self.w_limit), np.sqrt(self.w_rest)
         tau = P[:, 0]
-        r_tw = np.maximum(tau - self.hi[:, 0], 0.0) + np.minimum(tau - self.lo[:, 0], 0.0)
+        lo, hi = self.lo[sel], self.hi[sel]
+        r_tw = np.maximum(tau - hi[:, 0], 0.0) + np.minimum(tau - lo[:, 0], 0.0)
         s = P[:, 1:]
-        A = np.where(s >= 0, self.hi[:, 1:], -self.lo[:, 1:])
+        A = np.where(s >= 0, hi[:, 1:], -lo[:, 1:])
         A = np.maximum(A, np.deg2rad(1.0))
         z = s / A
         e = np.sqrt(np.einsum("ni,ni->n", z, z))

@@ -179,8 +179,9 @@ class Refiner:
         r_d = np.concatenate(rs) if rs else np.zeros(0)
         cost = float(r_d @ r_d)
         # priors (block-diagonal / diagonal: added to H directly)
-        rp, blk = self._prior_blocks(th, jac)
-        cost += float(rp.ravel() @ rp.ravel())
+        if self.w_pose > 0:
+            pc, pg, pH = self.prior.normal_terms(th)
+            cost += self.w_pose * pc
         if self.fit_shape and self.w_shape > 0:
             cost += self.w_shape * float(betas @ betas)
         if fd.theta_prev is not None and self.w_temporal > 0:
@@ -191,10 +192,9 @@ class Refiner:
         Jd = np.concatenate(Js) if Js else np.zeros((0, self.n_params))
         H = Jd.T @ Jd
         g = Jd.T @ r_d
-        Hp = np.einsum("nri,nrj->nij", blk, blk)
-        gp = np.einsum("nri,nr->ni", blk, rp)
-        H[self._prior_rows, self._prior_cols] += Hp
-        g[:_NT].reshape(N_JOINTS, 3)[self.prior.joints] += gp
+        if self.w_pose > 0:
+            H[self._prior_rows, self._prior_cols] += self.w_pose * pH
+            g[:_NT] += self.w_pose * pg.ravel()
         if self.fit_shape and self.w_shape > 0:
             ib = np.arange(_NT, _NT + self.nb)
             H[ib, ib] += self.w_shape
@@ -204,15 +204,6 @@ class Refiner:
             H[it, it] += self.w_temporal
             g[:_NT] += self.w_temporal * dth
         return cost, H, g
-
-    def _prior_blocks(self, th, jac):
-        """Pose prior as (r (n, 5), J blocks (n, 5, 3)), scaled by sqrt(w_pose)."""
-        if self.w_pose <= 0:
-            n = self.prior.joints.size
-            return np.zeros((n, 5)), np.zeros((n, 5, 3))
-        r, J = self.prior.residual_blocks(th[self.prior.joints], jac)
-        w = np.sqrt(self.w_pose)
-        return r * w, (J * w if J is not None else None)
 
     def loss_grad(self, state: FitState, fd: FrameData) -> tuple[float, np.ndarray]:
         """(L, dL/dx) at ``state`` (x = pack(state)); for tests and Adam."""
