@@ -229,6 +229,8 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         pipe.add_frame_listener(preview.publish_frame)
         pipe.add_keypoint_listener(preview.publish_keypoints)
         pipe.add_pose_listener(preview.publish_pose)
+        if getattr(preview, "on_estop", False) is None:  # the page's button stops this replay's sinks
+            preview.on_estop = pipe.estop
     t0 = time.perf_counter()
     pipe.start()
     try:
@@ -290,7 +292,7 @@ def main(args) -> int:
         print(f"preview: {preview.url}", flush=True)
     try:
         run = run_replay(cfg, fast=not args.realtime, calibration=calib, out_recording=args.out_recording,
-                         max_frames=args.max_frames)
+                         max_frames=args.max_frames, preview=preview)
     finally:
         if preview is not None:
             preview.stop()
