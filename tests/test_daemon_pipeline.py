@@ -179,12 +179,16 @@ def test_camera_vanishes_and_returns_pipeline_recovers():
     assert rig.opens["cam0"] >= 2
 
 
-def test_multiview_triangulates_and_degrades_when_a_camera_is_lost():
+@pytest.mark.parametrize("grouper", ["fake", "real"])
+def test_multiview_triangulates_and_degrades_when_a_camera_is_lost(grouper):
     names = ["cam0", "cam1", "cam2"]
     rig = FakeRig(fps=100)
     fitter = FakeFitter()
     sink = FakeSink(queue_len=1000)
-    pipe = Pipeline(config(3, calibrated=True), make_components(rig, [sink], fitter, calibration_for(names)))
+    comp = make_components(rig, [sink], fitter, calibration_for(names))
+    if grouper == "real":
+        comp.make_grouper = pytest.importorskip("mocapd.drivers.cameras.grouping").FrameGrouper
+    pipe = Pipeline(config(3, calibrated=True), comp)
     assert pipe.multiview
     pipe.start()
     assert wait_until(lambda: len(fitter.fits) > 10)
@@ -246,13 +250,15 @@ def test_nan_frames_between_good_ones_are_skipped():
             assert r.pose.is_finite()
 
 
-def test_lossless_replay_is_deterministic_and_complete():
+@pytest.mark.parametrize("grouper", ["fake", "real"])
+def test_lossless_replay_is_deterministic_and_complete(grouper):
     def once():
         rig = FakeRig(fps=60, n_frames=80, file_time=True, meta_fn=lambda cam, seq: {"none": 30 <= seq < 70})
         res = []
-        pipe = Pipeline(config(2, calibrated=True, filter={"lost_after_s": 0.2}),
-                        make_components(rig, [FakeSink(queue_len=200)], FakeFitter(),
-                                        calibration_for(["cam0", "cam1"])),
+        comp = make_components(rig, [FakeSink(queue_len=200)], FakeFitter(), calibration_for(["cam0", "cam1"]))
+        if grouper == "real":
+            comp.make_grouper = pytest.importorskip("mocapd.drivers.cameras.grouping").FrameGrouper
+        pipe = Pipeline(config(2, calibrated=True, filter={"lost_after_s": 0.2}), comp,
                         lossless=True, on_result=res.append)
         pipe.start()
         assert pipe.wait_done(10)
