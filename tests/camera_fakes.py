@@ -129,6 +129,7 @@ class FakeOakWorld:
         self.K = [[100.0, 0.0, 80.0], [0.0, 101.0, 60.0], [0.0, 0.0, 1.0]]
         self.dist = [-0.1, 0.02, 0.001, -0.001, 0.003] + [0.0] * 9
         self.depth_mm = 1500
+        self.loss_error = "xlink"      # what reading a lost device raises: "xlink" or "queue_closed"
 
     def unplug(self):
         self.plugged = False
@@ -247,6 +248,9 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
     dai.Device = Device
 
     class MessageQueue:
+        class QueueException(Exception):  # noqa: N818 - depthai's name
+            pass
+
         def __init__(self, maxSize, blocking, producer):
             self.maxSize, self.blocking = maxSize, blocking
             self._producer = producer
@@ -254,8 +258,13 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
         def tryGet(self):
             return self._producer(block=False)
 
+        def close(self):
+            pass
+
         def get(self, timeout=None):
             return self._producer(block=True, timeout=timeout)
+
+    dai.MessageQueue = MessageQueue
 
     class Output:
         def __init__(self, pipeline, kind, size, typ, fps):
@@ -347,6 +356,8 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
             if not self.running:
                 raise RuntimeError("pipeline not running")
             if world.generation != self._gen:
+                if world.loss_error == "queue_closed":
+                    raise MessageQueue.QueueException("MessageQueue was closed")
                 raise XLinkReadError("Couldn't read data from stream: X_LINK_ERROR")
             period = 1.0 / (out.fps or world.fps)
             now = time.monotonic()

@@ -79,8 +79,10 @@ def test_v4l2_unplug_replug_recovers_and_reports_once(v4l2_world, caplog):
     assert 4 <= attempts < 30
 
 
-def test_oak_xlink_error_rebuilds_pipeline(oak_world, caplog):
+@pytest.mark.parametrize("loss", ["xlink", "queue_closed"])
+def test_oak_device_loss_rebuilds_pipeline(oak_world, caplog, loss):
     caplog.set_level(logging.INFO, logger="mocapd.cameras")
+    oak_world.loss_error = loss
     with open_camera(cfg("oak")) as cam:
         assert len(read_frames(cam, 3)) == 3
         assert oak_world.pipelines_started == 1
@@ -92,7 +94,7 @@ def test_oak_xlink_error_rebuilds_pipeline(oak_world, caplog):
         assert len(read_frames(cam, 30, timeout_s=3.0)) == 30
         assert oak_world.pipelines_started >= 2 and cam.builds >= 2
     msgs = warnings_of(caplog, "failed")
-    assert len(msgs) == 1 and "X_LINK" in msgs[0].getMessage()
+    assert len(msgs) == 1 and ("X_LINK" if loss == "xlink" else "QueueException") in msgs[0].getMessage()
     assert len(warnings_of(caplog, "recovered")) == 1
 
 

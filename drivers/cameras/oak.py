@@ -15,8 +15,9 @@ fake ``depthai`` module with the v3 shape in ``sys.modules``). The pipeline:
 - ``ImgFrame.getTimestamp()`` is on depthai's host clock (``dai.Clock``);
   the offset to ``time.monotonic_ns()`` is measured at start-up, so frame
   times are host monotonic ns;
-- an X_LINK error (or any depthai runtime error) while reading is a device
-  failure: the base class closes the pipeline and rebuilds it with back-off.
+- an X_LINK error (or any depthai runtime error, or ``QueueException`` from a
+  queue depthai closed) while reading is a device failure: the base class
+  closes the pipeline and rebuilds it with back-off.
 """
 
 from __future__ import annotations
@@ -68,6 +69,9 @@ class OakCamera(CameraSource):
     # ------------------------------------------------------------- open
     def _open_internal(self) -> None:
         dai = self._dai = _import_depthai()
+        # what a lost device raises while reading: X_LINK errors (RuntimeError subclasses)
+        # and, once depthai has closed the queues, MessageQueue.QueueException
+        self._vendor_errors = (RuntimeError, getattr(dai.MessageQueue, "QueueException", RuntimeError))
         c = self.cfg
         want = None if c.device in (None, "") else str(c.device)
         try:
@@ -126,7 +130,6 @@ class OakCamera(CameraSource):
 
     # ------------------------------------------------------------- read
     def _read_internal(self, timeout: float) -> RawFrame | None:
-        dai = self._dai
         if self._q_color is None:
             raise DeviceIOError(f"oak {self.name}: not open")
         try:
@@ -138,8 +141,8 @@ class OakCamera(CameraSource):
             img = msg.getCvFrame()
             ts_ns = timedelta_to_ns(msg.getTimestamp()) + self._offset_ns
             depth = self._depth_for(ts_ns) if self._q_depth is not None else None
-        except (dai.XLinkError, RuntimeError) as e:
-            raise DeviceIOError(f"oak {self.name}: X_LINK error: {e}") from e
+        except self._vendor_errors as e:
+            raise DeviceIOError(f"oak {self.name}: device lost ({type(e).__name__}: {e})") from e
         if img.ndim == 2:
             img = np.repeat(img[..., None], 3, axis=2)
         seq = msg.getSequenceNum()
