@@ -100,9 +100,17 @@ def default_components() -> Components:
     def make_fitter(fcfg):
         return fitter_cls(load_body(fcfg.body), fcfg)
 
+    def make_detector(mcfg):
+        # the full-image person mask costs ~25 ms a frame and nothing downstream of
+        # the realtime path uses it (recordings do not store it)
+        try:
+            return detector_cls(mcfg, with_mask=False)
+        except TypeError:
+            return detector_cls(mcfg)
+
     return Components(
         open_camera=open_camera,
-        make_detector=detector_cls,
+        make_detector=make_detector,
         lift=lift,
         triangulate=triangulate,
         make_fitter=make_fitter,
