@@ -375,3 +375,27 @@ enabled = false
     assert p.returncode == 0, err[-2000:]
     assert lis.has("STOPPING=1")
     assert "INFO mocapd.service: mocapd running" in err and "shutting down" in err
+
+
+def test_preview_page_is_served_by_the_daemon_and_fed_from_the_listeners(tmp_path):
+    pytest.importorskip("mocapd.daemon.preview")
+    import urllib.request
+
+    cfg = write_cfg(tmp_path / "m.toml").read_text().replace("[preview]\nenabled = false",
+                                                             "[preview]\nenabled = true\nport = 0")
+    (tmp_path / "p.toml").write_text(cfg)
+    svc = Service(tmp_path / "p.toml", make_components(FakeRig(fps=100)), Notifier(env={}))
+    seen = {}
+
+    def script():
+        assert svc.started.wait(5)
+        assert wait_until(lambda: svc.pipeline.published > 10, 5)
+        with urllib.request.urlopen(svc.preview.url, timeout=5) as r:
+            seen["status"] = r.status
+            seen["html"] = r.read(2000).decode("utf-8", "replace")
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    assert svc.run() == 0
+    t.join(5)
+    assert seen["status"] == 200 and "<html" in seen["html"].lower()
