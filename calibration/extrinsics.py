@@ -310,6 +310,10 @@ def calibrate_extrinsics(board: Board, cams: Mapping[str, CameraModel],
                          detections: Mapping[str, Mapping[object, BoardDetection]],
                          reference_frame=None, refine_intrinsics: bool = False, **kw) -> ExtrinsicsResult:
     """Poses of every camera (intrinsics from ``cams``) from synchronised board views."""
+    if board.kind == "checkerboard" and sum(board.corners) % 2 == 0:
+        log.warning("a %dx%d checkerboard looks the same turned by 180°: views may disagree on its "
+                    "corner order; use one with inner corner counts of different parity (e.g. 4x7) "
+                    "or ChArUco", *board.corners)
     cams = {n: c for n, c in cams.items() if detections.get(n)}
     absent = [n for n in detections if n not in cams and detections[n]]
     if absent:

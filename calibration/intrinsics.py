@@ -177,7 +177,38 @@ def _detect_checkerboard(board: Board, gray: np.ndarray, max_side: int):
     spacing = min(spacing, np.linalg.norm(np.diff(cor.reshape(r, c, 2), axis=0), axis=-1).min())
     win = int(np.clip(0.3 * spacing, 2, 15))
     cor = cv2.cornerSubPix(gray, cor.reshape(-1, 1, 2), (win, win), (-1, -1), _SUBPIX)
-    return np.arange(board.n_corners), cor.reshape(-1, 2).astype(np.float64)
+    return np.arange(board.n_corners), canonical_checkerboard_order(gray, cor.reshape(-1, 2), board.corners)
+
+
+def canonical_checkerboard_order(gray: np.ndarray, uv: np.ndarray, corners: tuple[int, int]) -> np.ndarray:
+    """Reorder detected checkerboard corners (rows of ``cols`` points) so that every view labels
+    them alike, which extrinsics from several cameras need. OpenCV 5's detector already does
+    this for boards of mixed parity (measured: 4x7 under 12 in-plane turns); this is the guard
+    that keeps it so whatever the detector.
+
+    1. Handedness: the board is seen from the front, so its x (along a row) and y (down the
+       columns) must turn clockwise in the image (z into the board); else the rows are mirrored.
+    2. The square inside corner 0 must be the dark one. A board whose squares change colour
+       under a half turn (inner corner counts of different parity, e.g. 4x7) is then labelled
+       uniquely; a symmetric one (e.g. 6x8) keeps a 180° ambiguity (use ChArUco there).
+    """
+    c, r = corners
+    g = np.asarray(uv, dtype=np.float64).reshape(r, c, 2)
+    vx, vy = g[0, -1] - g[0, 0], g[-1, 0] - g[0, 0]
+    if vx[0] * vy[1] - vx[1] * vy[0] < 0:
+        g = g[:, ::-1]
+
+    def square_level(i: int, j: int) -> float:
+        q = g[i:i + 2, j:j + 2].reshape(4, 2)
+        ctr = q.mean(0)
+        rad = max(1, int(0.15 * min(np.linalg.norm(q[1] - q[0]), np.linalg.norm(q[2] - q[0]))))
+        x, y = int(round(ctr[0])), int(round(ctr[1]))
+        patch = gray[max(0, y - rad):y + rad + 1, max(0, x - rad):x + rad + 1]
+        return float(patch.mean()) if patch.size else 0.0
+
+    if (c + r) % 2 == 1 and square_level(0, 0) > square_level(r - 2, c - 2):
+        g = g[::-1, ::-1]
+    return g.reshape(-1, 2)
 
 
 def _detect_charuco(board: Board, gray: np.ndarray, min_corners: int = 6):

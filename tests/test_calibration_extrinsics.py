@@ -94,14 +94,15 @@ def test_disconnected_camera_is_an_error():
         calibrate_extrinsics(board, {n: CameraModel(n, c.K, c.dist, c.size_wh) for n, c in cams.items()}, dets)
 
 
-def test_cli_extrinsics_on_rendered_images(tmp_path):
-    """Three cameras in an arc see a ChArUco board in 6 poses; the CLI writes their poses."""
+@pytest.mark.parametrize("kind,corners", [("charuco", (6, 4)), ("checkerboard", (4, 7))])
+def test_cli_extrinsics_on_rendered_images(tmp_path, kind, corners):
+    """Three cameras in an arc see a board in 6 poses; the CLI writes their poses."""
     from mocapd.daemon.cli import main
 
     K = np.array([[600.0, 0, 319.5], [0, 600, 239.5], [0, 0, 1]])
     cams = {f"c{i}": CameraModel(f"c{i}", K, np.zeros(5), (640, 480)).look_at(
         [1.2 * np.sin(a), 0.0, -1.2 * np.cos(a)], [0, 0, 0]) for i, a in enumerate(np.radians([-35, 0, 35]))}
-    board = Board("charuco", (6, 4), 0.05)
+    board = Board(kind, corners, 0.05)
     rng = np.random.default_rng(5)
     centre = board.object_points().mean(0)
     args = []
@@ -117,8 +118,8 @@ def test_cli_extrinsics_on_rendered_images(tmp_path):
     intr = tmp_path / "intr.toml"
     save_calibration({n: CameraModel(n, c.K, c.dist, c.size_wh) for n, c in cams.items()}, intr)
     out = tmp_path / "rig.toml"
-    rc = main(["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", "charuco",
-               "--corners", "6x4", "--square-mm", "50", "--out", str(out), "--no-progress"])
+    rc = main(["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", kind,
+               "--corners", "{}x{}".format(*corners), "--square-mm", "50", "--out", str(out), "--no-progress"])
     assert rc == 0
     got = load_calibration(out)
     for n, (mm, deg) in relative_errors(cams, got).items():

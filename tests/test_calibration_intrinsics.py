@@ -122,3 +122,15 @@ def test_cli_board_png_is_detectable(tmp_path):
                  "--px-per-square", "60", "--out", str(out)]) == 0
     d = detect_board(Board("charuco", (6, 4), 0.04), cv2.imread(str(out)))
     assert d is not None and len(d.ids) == 24
+
+
+def test_checkerboard_corner_order_is_the_same_from_any_side():
+    """4x7 inner corners: labels follow the board, not the image, under any in-plane turn."""
+    board = Board("checkerboard", (4, 7), 0.05)
+    obj = board.object_points()
+    for ang in np.linspace(0, 2 * np.pi, 8, endpoint=False):
+        R = rotvec_to_rotmat(np.array([0.3, -0.2, ang]))
+        t = np.array([0, 0, 0.8]) - R @ obj.mean(0)
+        d = detect_board(board, board.render_view(TRUE, R, t))
+        assert d is not None
+        assert np.abs(TRUE.project(obj[d.ids] @ R.T + t) - d.uv).max() < 1.0, np.degrees(ang)
