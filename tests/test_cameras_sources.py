@@ -151,3 +151,35 @@ def test_synthetic_default_body_renders():
     with open_camera(syn(path=None)) as cam:
         f = cam.read(5.0)
     assert f is not None and f.meta["gt"]["mask"].sum() > 100
+
+
+def test_fake_depthai_has_the_real_v3_shape():
+    """Every depthai name the OAK driver uses exists in the installed depthai (v3), so the
+    fake cannot drift from the real API."""
+    import inspect
+    import re
+
+    dai = pytest.importorskip("depthai")
+    from mocapd.drivers.cameras import oak as oak_mod
+
+    assert int(dai.__version__.split(".")[0]) >= 3
+    src = inspect.getsource(oak_mod)
+    for path in sorted(set(re.findall(r"dai\.([A-Za-z_][\w.]*)", src))):
+        obj = dai
+        for part in path.split("."):
+            assert hasattr(obj, part), f"depthai has no {path}"
+            obj = getattr(obj, part)
+    for cls, methods in {
+        dai.node.Camera: ["build", "requestOutput"],
+        dai.node.StereoDepth: ["build", "setDepthAlign", "setOutputSize"],
+        dai.Node.Output: ["createOutputQueue"],
+        dai.MessageQueue: ["tryGet", "get"],
+        dai.ImgFrame: ["getCvFrame", "getFrame", "getTimestamp", "getSequenceNum"],
+        dai.Device: ["readCalibration", "getAllAvailableDevices", "close"],
+        dai.DeviceInfo: ["getDeviceId"],
+        dai.CalibrationHandler: ["getCameraIntrinsics", "getDistortionCoefficients"],
+        dai.Pipeline: ["create", "start", "stop"],
+    }.items():
+        for m in methods:
+            assert hasattr(cls, m), f"depthai {cls.__name__} has no {m}"
+    assert hasattr(dai.node.StereoDepth, "depth") and hasattr(dai.ImgFrame.Type, "BGR888i")
