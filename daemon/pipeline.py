@@ -616,9 +616,18 @@ class Pipeline:
         self._dispatch.pose.append(fn)
 
     def start(self) -> Pipeline:
+        """Open sinks and recorder, start the threads. On failure everything
+        already started is stopped again (sinks to safe state) and the error raised."""
         if self._started:
             return self
         self._started = True
+        try:
+            return self._start()
+        except BaseException:
+            self.stop(timeout=2.0, force=True)
+            raise
+
+    def _start(self) -> Pipeline:
         c = self.cfg
         self.fitter = self.comp.make_fitter(c.fitting)
         self._body = getattr(self.fitter, "body", None)

@@ -340,3 +340,19 @@ def test_a_stage_that_raises_does_not_stop_the_pipeline():
     assert pipe.wait_done(5)
     pipe.stop(2)
     assert len(out) == 20 and sum(r.pose is not None for r in out) >= 10
+
+
+def test_a_failing_start_stops_what_it_started():
+    from mocapd.daemon.errors import ModelError
+
+    sink = FakeSink()
+    comp = make_components(FakeRig(), [sink])
+
+    def no_detector(cfg):
+        raise ModelError("model file missing")
+
+    comp.make_detector = no_detector
+    pipe = Pipeline(config(1), comp)
+    with pytest.raises(ModelError):
+        pipe.start()
+    assert sink.safe_state  # the sink had started: it was stopped again
