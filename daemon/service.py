@@ -179,15 +179,14 @@ class Service:
 
     # -- run ----------------------------------------------------------------
     def run(self) -> int:
+        ok = False
         with self.capture_signals():
             try:
                 self.startup()
-            except BaseException:
-                self._teardown_pipeline(force=True)
-                raise
-            if not self.should_exit:
-                self.main_loop()
-            ok = self.shutdown()
+                if not self.should_exit:
+                    self.main_loop()
+            finally:  # whatever happened: sinks to safe state, recording closed
+                ok = self.shutdown()
         return 0 if ok else 1
 
     def _build(self, cfg: Config) -> Pipeline:
@@ -355,6 +354,9 @@ class Service:
     def shutdown(self) -> bool:
         """Ordered: STOPPING=1, stop intake and drain within the limit, sinks
         to safe state, recording flushed, then the endpoints."""
+        if self.pipeline is None and self.metrics_server is None and self.preview is None:
+            self.notify.close()  # nothing was started (e.g. the config was refused)
+            return True
         log.info("shutting down%s", " (forced)" if self.force_exit else "")
         self.notify.stopping()
         t0 = time.monotonic()
