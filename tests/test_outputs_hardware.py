@@ -494,3 +494,58 @@ def test_maestro_set_speed_from_max_speed_matches_doc_vector():
     assert drain(p)[:7] == bytes.fromhex("AA AA 0C 07 05 0C 01")  # auto-baud byte, then the Pololu form
     s.driver.close()
     p.driver.close()
+
+
+# ------------------------------------------- the doc vectors, from the sinks
+def one_channel(kind, index, neutral, unit, lo, hi):
+    from mocapd.daemon.config import ChannelConfig
+
+    return ChannelConfig(name=f"c{index}", index=index, joint="l_elbow", unit=unit, offset=neutral, neutral=neutral,
+                         min=lo, max=hi, max_speed=1.0)
+
+
+def first_targets(s) -> bytes:
+    """The bytes of the first command frame on the wire (after the start-up commands)."""
+    s._tick(0.0)
+    data = drain(s)
+    s.driver.close()
+    return data
+
+
+def test_sinks_put_the_doc_vectors_on_loop():
+    # Maestro compact: channel 2 at 1500 us -> 84 02 70 2E
+    s = hw_sink("maestro", chans=[one_channel("maestro", 2, 1500.0, "us", 1000, 2000)])
+    assert first_targets(s)[-4:] == bytes.fromhex("84 02 70 2E")
+    # Pololu protocol, device 12, channel 0 -> AA 0C 04 00 70 2E
+    s = hw_sink("maestro", chans=[one_channel("maestro", 0, 1500.0, "us", 1000, 2000)], protocol="pololu")
+    assert first_targets(s)[-6:] == bytes.fromhex("AA 0C 04 00 70 2E")
+    # Dynamixel Sync Write, ID 1 = 150, ID 2 = 170 counts (degrees 150 and 170 * 360/4096)
+    chans = [one_channel("dynamixel", i, c * 360 / 4096, "deg", 0, 360) for i, c in ((1, 150), (2, 170))]
+    s = hw_sink("dynamixel", chans=chans, baudrate=1_000_000)
+    assert first_targets(s).endswith(bytes.fromhex(
+        "FF FF FD 00 FE 11 00 83 74 00 04 00 01 96 00 00 00 02 AA 00 00 00 82 87"))
+    # SSC-32 group move -> #5P1600#10P750T2500\r
+    chans = [one_channel("ssc32", 5, 1600.0, "us", 500, 2500), one_channel("ssc32", 10, 750.0, "us", 500, 2500)]
+    s = hw_sink("ssc32", chans=chans, group_time_ms=2500)
+    assert first_targets(s) == b"#5P1600#10P750T2500\r"
+
+
+def test_can_sinks_put_the_doc_vectors_on_the_bus(request):
+    chan = f"vec-{request.node.name}"
+    rx = can.Bus(chan, interface="virtual")
+    try:
+        s = hw_sink("odrive", chans=[one_channel("odrive", 1, 1.0, "turns", -2, 2)], port=chan, interface="virtual")
+        s._tick(0.0)
+        s.driver.close()
+        m = [rx.recv(0.5) for _ in range(2)]
+        assert (m[0].arbitration_id, bytes(m[0].data[:4])) == (0x027, bytes([8, 0, 0, 0]))  # closed loop
+        assert (m[1].arbitration_id, bytes(m[1].data)) == (0x02C, bytes.fromhex("00 00 80 3F 00 00 00 00"))
+        s = hw_sink("cubemars", chans=[one_channel("cubemars", 1, 1.0, "rad", -2, 2)], port=chan,
+                    interface="virtual", mit_kp=50.0, mit_kd=1.0)
+        s._tick(0.0)
+        s.driver.close()
+        m = [rx.recv(0.5) for _ in range(2)]
+        assert bytes(m[0].data) == bytes.fromhex("FF FF FF FF FF FF FF FC")  # enter motor mode
+        assert (m[1].arbitration_id, bytes(m[1].data)) == (1, bytes.fromhex("8A 3C 7F F1 99 33 37 FF"))
+    finally:
+        rx.shutdown()
