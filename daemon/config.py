@@ -69,7 +69,10 @@ class ModelConfig(Section):
     """Keypoint model runtime (perception)."""
 
     path: str = Field("blazepose_full", description="shipped model name or path to an .onnx with a .toml spec beside it")
-    providers: list[str] = Field(["CPUExecutionProvider"], description="ONNX Runtime providers, in order of preference")
+    providers: list[str] = Field(
+        ["CUDAExecutionProvider", "CPUExecutionProvider"],
+        description="ONNX Runtime providers, in order of preference (ones this build lacks are skipped)",
+    )
     intra_op_threads: int = Field(1, ge=0, description="ONNX Runtime intra-op threads (0 = runtime default)")
     inter_op_threads: int = Field(1, ge=0, description="ONNX Runtime inter-op threads (0 = runtime default)")
     warmup_runs: int = Field(2, ge=0, description="inferences run at start-up before the first frame")
