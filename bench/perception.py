@@ -66,7 +66,7 @@ def main(argv=None) -> int:
             kp = det.process(Frame(v, img, i, i))
             n += 1
             if kp is not None:
-                k3 = lift(kp, cams[v])
+                k3 = lift(kp, cams[v], depth_unit=det.depth_unit)
                 tt = (time.perf_counter() - t0) * 1e3
                 cpu.append((time.process_time() - c0) * 1e3)
                 found += 1

@@ -154,7 +154,7 @@ def main(args) -> int:
             rows["presence"].append(0.0)
             rows["rel_depth"].append(np.full(N_KP, np.nan))
         else:
-            k3 = lift(kp, cam, scale_m=args.stature)
+            k3 = lift(kp, cam, scale_m=args.stature, depth_unit=det.depth_unit)
             rows["kp2d"].append(kp.uv_px)
             rows["conf"].append(kp.conf)
             rows["kp3d"].append(k3.xyz_m)

@@ -25,6 +25,8 @@ a model that follows one plugs in without code::
     layout = "NCHW"              # of the heatmaps and depth maps
     beta = 1.0                   # softmax sharpness
     conf = "peak_sigmoid"        # peak_sigmoid | peak_prob | none
+    depth_unit = "metres"        # of the depth maps: metres | bone (units of the reference-bone sum)
+    depth_scale = 1.0            # multiplies the decoded depth
 
     [halpe]                      # Halpe-26 name = model name, or [a, b] for the midpoint (lower conf)
     nose = "nose"

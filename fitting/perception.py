@@ -59,6 +59,10 @@ class PersonKeypointDetector:
         self.min_roi_frac = min_roi_frac
         self.body_floor = body_floor
         self.roi_cfg = self.spec.extra.get("roi", {})
+        main = self.spec.output(self.spec.main_kind)
+        default_unit = "pixels" if main.get("depth_in_crop_pixels", False) else "metres"
+        #: unit of ``Keypoints2p5D.rel_depth`` for :func:`mocapd.fitting.lifting.lift` (``depth_unit=``)
+        self.depth_unit = str(main.get("depth_unit", default_unit))
         det_cfg = dict(self.spec.extra.get("detector", {}))
         self.detector = None
         if cfg.detector == "blazepose":

@@ -350,3 +350,12 @@ def test_lift_relative_depth_pixels_and_iqbal_closed_form():
     # a taller person seen at the same pixels is farther away, in proportion
     k3t = lift(kpm, cam, scale_m=1.70 * 1.2, method="rel_depth", depth_unit="bone")
     assert np.isfinite(k3t.xyz_m).all()
+
+
+def test_detector_reports_the_depth_unit_for_lifting(tmp_path):
+    k = len(K_NAMES)
+    spec = _tiny_model(tmp_path, _peaked(k, [(0, 0)] * k), np.zeros((1, k, HM, HM)), spec_extra='depth_unit = "bone"')
+    det = PersonKeypointDetector(ModelConfig(path=str(spec), detector="none", warmup_runs=0), with_mask=False)
+    assert det.depth_unit == "bone"
+    bp = PersonKeypointDetector(ModelConfig(warmup_runs=0), with_mask=False)
+    assert bp.depth_unit == "pixels"
