@@ -41,8 +41,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mocapd.fitting.kinematics import Kinematics, ShapeState
-from mocapd.fitting.rotations import rotmat_between, rotmat_to_rotvec, rotvec_to_rotmat
+from mocapd.fitting.kinematics import Kinematics, ShapeState, exp_and_right_jacobian
+from mocapd.fitting.rotations import rotmat_between, rotmat_to_rotvec
 from mocapd.fitting.types import HALPE_INDEX, N_JOINTS, N_KP, SMPL_JOINTS
 
 __all__ = [
@@ -326,6 +326,8 @@ class Kama:
     def _hinge(self, oc, L, a_, good, Gp, d_rest, X, Xbar, c) -> None:
         """Replace the dropped twist of hinge-limb roots (in place) by the twist that puts
         the observed limb plane's normal on the child's hinge axis (see HINGE)."""
+        if not any(j in HINGE for j in oc):
+            return
         rows = [n for n, j in enumerate(oc) if j in HINGE and good[n]]
         rows = [n for n in rows if c[HINGE[oc[n]][0]] > 0 and c[HINGE[oc[n]][1]] > 0]
         if not rows:
@@ -341,12 +343,13 @@ class Kama:
         r = Xbar[end] - Xbar[mid]
         r /= np.maximum(np.sqrt(np.einsum("ni,ni->n", r, r)), 1e-18)[:, None]
         # how far the observed child bone leaves the bone axis (0 = straight limb: ambiguous)
-        sinb = np.sqrt(np.einsum("ni,ni->n", np.cross(u, d), np.cross(u, d)))
+        ud = _cross(u, d)
+        sinb = np.sqrt(np.einsum("ni,ni->n", ud, ud))
         w = np.clip((sinb - _HINGE_SIN[0]) / (_HINGE_SIN[1] - _HINGE_SIN[0]), 0.0, 1.0)
         if not np.any(w > 0):
             return
         tau = _hinge_twist_angle(u, h, d, r) * w
-        Lt = L[rows] @ rotvec_to_rotmat(u * tau[:, None])
+        Lt = L[rows] @ exp_and_right_jacobian(u * tau[:, None], jac=False)[0]
         L[rows] = Lt
         a_[rows] = log_rotmat(Lt)
 
@@ -387,7 +390,7 @@ class Kama:
         # 2. thorax: the pelvis→thorax rotation shared equally over spine1..3
         if okt and ok0:
             rel = log_rotmat((G[0].T @ Rt)[None])[0] / len(SPLIT)
-            Ls = rotvec_to_rotmat(rel)
+            Ls = exp_and_right_jacobian(rel[None], jac=False)[0][0]
             det[list(SPLIT)] = True
         else:
             rel, Ls = np.zeros(3), np.eye(3)
@@ -442,6 +445,19 @@ class Kama:
         return KamaResult(aa, s, t, s * kp + t, det)
 
 
+_I1 = np.array([1, 2, 0])
+_I2 = np.array([2, 0, 1])
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays (np.cross is ~5x slower for small n)."""
+    return a[:, _I1] * b[:, _I2] - a[:, _I2] * b[:, _I1]
+
+
+def _wrap(x):
+    return (x + np.pi) % (2 * np.pi) - np.pi
+
+
 def _hinge_twist_angle(u, h, d, r):
     """Twist tau about the unit bone u (n, 3) after which the child's observed unit bone d
     is reachable from its rest bone r by a rotation about the hinge axis h alone:
@@ -450,13 +466,13 @@ def _hinge_twist_angle(u, h, d, r):
     hu = np.einsum("ni,ni->n", h, u)
     ud = np.einsum("ni,ni->n", u, d)
     A = np.einsum("ni,ni->n", h, d) - hu * ud
-    B = -np.einsum("ni,ni->n", h, np.cross(u, d))
+    B = -np.einsum("ni,ni->n", h, _cross(u, d))
     D = np.einsum("ni,ni->n", h, r) - hu * ud
     rho = np.sqrt(A * A + B * B)
     phi0 = np.arctan2(B, A)
     dl = np.arccos(np.clip(D / np.maximum(rho, 1e-12), -1.0, 1.0))
-    t1 = np.angle(np.exp(1j * (phi0 + dl)))
-    t2 = np.angle(np.exp(1j * (phi0 - dl)))
+    t1 = _wrap(phi0 + dl)
+    t2 = _wrap(phi0 - dl)
     return np.where(np.abs(t1) <= np.abs(t2), t1, t2)
 
 

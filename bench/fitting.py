@@ -1,0 +1,308 @@
+"""Fitting benchmark: KAMA, KAMA + refinement, streaming, and a SMPLify-style baseline.
+
+Synthetic ground truth from the body model (``--body``, default the shipped open
+body, else the procedural toy body): random poses within the joint limits of
+``mocapd.fitting.prior`` (twist included), random facing, random shape; and a
+few smooth motions (for the streaming fitter). Keypoints get isotropic
+Gaussian noise of 0, 10, 20 and 40 mm RMS (3D), plus a 20 mm case with 20 % of
+the keypoints dropped (confidence 0).
+
+Metrics (mm / degrees, mean over frames):
+- MPJPE-24: all 24 SMPL joints (includes what 26 keypoints cannot determine:
+  spine split, collar, wrist/hand rotations, twists);
+- MPJPE-det: the 16 joints whose positions the keypoints determine (pelvis,
+  hips, knees, ankles, feet, head, shoulders, elbows, wrists);
+- KP: the 26 model keypoints against the (noise-free) ground-truth keypoints;
+- PA: MPJPE-24 after a similarity Procrustes alignment;
+- MPVE: all vertices; ANG: geodesic error of the determined joints' global rotations.
+Times are per frame, CPU time of this thread (``time.thread_time``), p50 / p99 ms.
+
+Run: ``python bench/fitting.py [--frames 60] [--body open|toy|PATH]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+from mocapd.daemon.config import FittingConfig  # noqa: E402
+from mocapd.fitting.kama import Kama, kabsch, procrustes_scale_trans  # noqa: E402
+from mocapd.fitting.prior import sample_limited_poses  # noqa: E402
+from mocapd.fitting.refine import FitState, FrameData, Refiner  # noqa: E402
+from mocapd.fitting.rotations import rotvec_to_rotmat  # noqa: E402
+from mocapd.fitting.streaming import StreamingFitter  # noqa: E402
+from mocapd.fitting.types import HALPE_INDEX, SMPL_JOINTS, Keypoints3D  # noqa: E402
+
+_J = {n: i for i, n in enumerate(SMPL_JOINTS)}
+DETERMINED = [_J[n] for n in ("pelvis", "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle",
+                              "l_foot", "r_foot", "head", "l_shoulder", "r_shoulder", "l_elbow",
+                              "r_elbow", "l_wrist", "r_wrist")]  # fmt: skip
+ANGLE_JOINTS = [_J[n] for n in ("pelvis", "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle",
+                                "r_ankle", "head", "l_shoulder", "r_shoulder", "l_elbow", "r_elbow")]  # fmt: skip
+TORSO = [HALPE_INDEX[n] for n in ("l_hip", "r_hip", "l_shoulder", "r_shoulder", "neck", "hip")]
+
+
+def load_body(name: str):
+    from mocapd.daemon.errors import ModelError
+    from mocapd.fitting import load_body_model
+    from mocapd.fitting.toy_body import make_toy_body
+
+    if name == "toy":
+        return make_toy_body()
+    try:
+        return load_body_model(name)
+    except ModelError as e:
+        if name != "open":
+            raise
+        print(f"# open body not available ({e}); using the procedural toy body", file=sys.stderr)
+        return make_toy_body()
+
+
+def ground_truth(body, n: int, rng):
+    """Random limited poses: facing anywhere, upright within ~20 degrees, 2.5-4 m away."""
+    th = sample_limited_poses(n, rng, frac=0.8, twist=True)
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    tilt = rng.normal(scale=0.15, size=(n, 2))
+    for i in range(n):
+        R = rotvec_to_rotmat(np.array([np.pi, 0, 0])) @ rotvec_to_rotmat(
+            np.array([tilt[i, 0], yaw[i], tilt[i, 1]])
+        )
+        from mocapd.fitting.rotations import rotmat_to_rotvec
+
+        th[i, 0] = rotmat_to_rotvec(R)  # camera frame: y down
+    betas = rng.normal(scale=0.7, size=(n, 10))
+    trans = np.stack(
+        [rng.uniform(-0.5, 0.5, n), rng.uniform(-0.2, 0.4, n), rng.uniform(2.5, 4.0, n)], -1
+    )
+    return th, betas, trans
+
+
+def motions(body, n_seq: int, T: int, rng):
+    """Smooth motions: cosine blends through 4 limited key poses, a slow turn."""
+    from mocapd.fitting.rotations import rotmat_to_rotvec
+
+    seqs = []
+    for _ in range(n_seq):
+        keys = sample_limited_poses(4, rng, frac=0.6, twist=True)
+        tt = np.linspace(0, 3, T)
+        i0 = np.minimum(tt.astype(int), 2)
+        w = 0.5 - 0.5 * np.cos(np.pi * (tt - i0))
+        th = keys[i0] * (1 - w[:, None, None]) + keys[i0 + 1] * w[:, None, None]
+        yaw = np.linspace(0, rng.uniform(-1.5, 1.5), T) + rng.uniform(-np.pi, np.pi)
+        for i in range(T):
+            th[i, 0] = rotmat_to_rotvec(
+                rotvec_to_rotmat(np.array([np.pi, 0, 0]))
+                @ rotvec_to_rotmat(np.array([0, yaw[i], 0]))
+            )
+        betas = np.broadcast_to(rng.normal(scale=0.7, size=10), (T, 10)).copy()
+        trans = np.stack([np.linspace(-0.4, 0.4, T), np.full(T, 0.1), np.full(T, 3.2)], -1)
+        seqs.append((th, betas, trans))
+    return seqs
+
+
+def add_noise(kp, noise_mm, drop, rng):
+    kp = kp + rng.normal(scale=noise_mm / 1000.0 / np.sqrt(3.0), size=kp.shape)
+    conf = np.ones(kp.shape[:-1])
+    if drop > 0:
+        conf[rng.uniform(size=conf.shape) < drop] = 0.0
+        kp = np.where(conf[..., None] > 0, kp, 0.0)
+    return kp, conf
+
+
+def similarity_align(a, b):
+    """a aligned to b with rotation, scale, translation (Umeyama)."""
+    R, _ = kabsch(a, b, np.ones(len(a)))
+    ar = (a - a.mean(0)) @ R.T
+    s = np.sum(ar * (b - b.mean(0))) / np.sum(ar * ar)
+    return s * ar + b.mean(0)
+
+
+def metrics(body, gt, fit, with_vertices: bool):
+    th, be, tr = gt
+    out = {}
+    Jg = body.joints(th, be, tr)[0]
+    Jf = body.joints(fit.theta, fit.betas, fit.trans, fit.scale)[0]
+    e = np.linalg.norm(Jg - Jf, axis=1)
+    out["mpjpe"] = e.mean()
+    out["det"] = e[DETERMINED].mean()
+    kg = body.keypoints(th, be, tr)[0]
+    kf = body.keypoints(fit.theta, fit.betas, fit.trans, fit.scale)[0]
+    out["kp"] = np.linalg.norm(kg - kf, axis=1).mean()
+    out["pa"] = np.linalg.norm(similarity_align(Jf, Jg) - Jg, axis=1).mean()
+    if with_vertices:
+        out["mpve"] = np.linalg.norm(
+            body.vertices(th, be, tr)[0]
+            - body.vertices(fit.theta, fit.betas, fit.trans, fit.scale)[0],
+            axis=1,
+        ).mean()
+    Gg = body.global_transforms(th, be)[0, :, :3, :3]
+    Gf = body.global_transforms(fit.theta, fit.betas)[0, :, :3, :3]
+    c = (np.einsum("jab,jab->j", Gg[ANGLE_JOINTS], Gf[ANGLE_JOINTS]) - 1) / 2
+    out["ang"] = np.rad2deg(np.arccos(np.clip(c, -1, 1))).mean()
+    return out
+
+
+def smplify_init(kama: Kama, x, conf):
+    """SMPLify-style start: mean (rest) pose, zero shape, global orientation by Kabsch on
+    the torso keypoints, then scale/translation by Procrustes."""
+    rest = kama.kin.rest_keypoints()
+    w = conf[TORSO]
+    R, _ = kabsch(rest[TORSO], x[TORSO], w)
+    from mocapd.fitting.kama import log_rotmat
+
+    th = np.zeros((24, 3))
+    th[0] = log_rotmat(R[None])[0]
+    kp = kama.kin.forward(th).kp
+    s, t = procrustes_scale_trans(kp, x, conf)
+    return FitState(th, np.zeros(kama.kin.n_betas), s, t)
+
+
+def timed(fn, *args, **kw):
+    t0 = time.thread_time()
+    r = fn(*args, **kw)
+    return r, (time.thread_time() - t0) * 1e3
+
+
+def run(body, frames: int, seed: int, iters: int):
+    rng = np.random.default_rng(seed)
+    kama = Kama(body)
+    cfg = FittingConfig()
+    ref = Refiner(body, kin=kama.kin, w_2d=cfg.w_2d, w_3d=cfg.w_3d, w_pose=cfg.w_pose,
+                  w_shape=cfg.w_shape, fit_shape=True)  # fmt: skip
+    th, be_rand, tr = ground_truth(body, frames, rng)
+    rows = []
+    # (label, noise mm, dropped fraction, shapes): "mean shape" = betas 0 in the ground truth
+    conds = [("0 mm, mean shape", 0, 0.0, False), ("0 mm", 0, 0.0, True), ("10 mm", 10, 0.0, True),
+             ("20 mm", 20, 0.0, True), ("40 mm", 40, 0.0, True), ("20 mm, 20% dropped", 20, 0.2, True)]  # fmt: skip
+    for label, noise, drop, shaped in conds:
+        be = be_rand if shaped else np.zeros_like(be_rand)
+        kp_gt = np.stack([body.keypoints(th[i], be[i], tr[i])[0] for i in range(frames)])
+        kp, conf = add_noise(kp_gt, noise, drop, rng)
+        res = {
+            k: []
+            for k in ("KAMA", f"KAMA+LM{iters}", "KAMA+LM20", "KAMA+Adam100", "SMPLify-Adam100")
+        }
+        tms = {k: [] for k in res}
+        for i in range(frames):
+            fd = FrameData(kp[i], conf[i])
+            r, tk = timed(kama, kp[i], conf[i])
+            init = FitState(r.pose_aa, np.zeros(kama.kin.n_betas), r.scale, r.trans)
+            res["KAMA"].append(init)
+            tms["KAMA"].append(tk)
+            for name, fn, kw in (
+                (f"KAMA+LM{iters}", ref.solve_lm, {"iters": iters}),
+                ("KAMA+LM20", ref.solve_lm, {"iters": 20}),
+                ("KAMA+Adam100", ref.solve_adam, {"iters": 100, "lr": 0.01}),
+            ):
+                (s, _), t = timed(fn, init, fd, **kw)
+                res[name].append(s)
+                tms[name].append(t + tk)
+            (s, _), t = timed(lambda x, c, f: ref.solve_adam(smplify_init(kama, x, c), f, 100, lr=0.02),
+                              kp[i], conf[i], fd)  # fmt: skip
+            res["SMPLify-Adam100"].append(s)
+            tms["SMPLify-Adam100"].append(t)
+        for name in res:
+            ms = [
+                metrics(body, (th[i], be[i], tr[i]), res[name][i], with_vertices=(i < 20))
+                for i in range(frames)
+            ]
+            m = {
+                k: np.mean([x[k] for x in ms if k in x]) * (1 if k == "ang" else 1000)
+                for k in ms[0]
+            }
+            rows.append(
+                (label, name, m, np.percentile(tms[name], 50), np.percentile(tms[name], 99))
+            )
+    return rows
+
+
+def run_streaming(body, n_seq: int, T: int, seed: int, iters: int):
+    rng = np.random.default_rng(seed + 1)
+    kama = Kama(body)
+    rows = []
+    seqs = motions(body, n_seq, T, rng)
+    for noise in (0, 20):
+        for name, cfg in (
+            (f"stream LM{iters}", FittingConfig(iters=iters, solver="lm")),
+            (
+                f"stream LM{iters} no-temporal",
+                FittingConfig(iters=iters, solver="lm", w_temporal=0.0),
+            ),
+            ("stream KAMA only", FittingConfig(iters=0)),
+        ):
+            ms, tms = [], []
+            for th, be, tr in seqs:
+                f = StreamingFitter(body, cfg)
+                f.kama = kama
+                kp_gt = body.keypoints(th.reshape(T, 72), be, tr)
+                kp, conf = add_noise(kp_gt, noise, 0.0, rng)
+                for i in range(T):
+                    k3 = Keypoints3D(timestamp_ns=i, xyz_m=kp[i], conf=conf[i], frame="camera:c")
+                    p, t = timed(f.fit, k3)
+                    st = FitState(p.pose_aa, p.betas, p.scale, p.trans_m)
+                    if i >= 5:  # after the start
+                        ms.append(metrics(body, (th[i], be[i], tr[i]), st, with_vertices=False))
+                        tms.append(t)
+            m = {k: np.mean([x[k] for x in ms]) * (1 if k == "ang" else 1000) for k in ms[0]}
+            rows.append(
+                (f"motion, {noise} mm", name, m, np.percentile(tms, 50), np.percentile(tms, 99))
+            )
+    return rows
+
+
+def print_table(rows):
+    hdr = f"| {'keypoints':<22} | {'method':<26} | MPJPE-24 | MPJPE-det |   KP |   PA |  MPVE |  ANG° | p50 ms | p99 ms |"
+    print(hdr)
+    print("|" + "|".join("-" * (len(c)) for c in hdr.split("|")[1:-1]) + "|")
+    for label, name, m, p50, p99 in rows:
+        mpve = f"{m['mpve']:5.1f}" if "mpve" in m else "    -"
+        print(f"| {label:<22} | {name:<26} | {m['mpjpe']:8.1f} | {m['det']:9.1f} | {m['kp']:4.1f} | "
+              f"{m['pa']:4.1f} | {mpve} | {m['ang']:5.1f} | {p50:6.2f} | {p99:6.2f} |")  # fmt: skip
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--frames", type=int, default=60, help="random-pose frames per noise level")
+    ap.add_argument("--body", default="open", help="open | toy | path")
+    ap.add_argument("--iters", type=int, default=None, help="LM iterations (default: config's)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-stream", action="store_true")
+    a = ap.parse_args(argv)
+    body = load_body(a.body)
+    iters = a.iters if a.iters is not None else FittingConfig().iters
+    print(f"# body {body.name!r} (V={body.n_vertices}); {a.frames} frames per condition; "
+          f"LM iters {iters}; 1 thread; CPU time per frame")  # fmt: skip
+    rows = run(body, a.frames, a.seed, iters)
+    if not a.no_stream:
+        rows += run_streaming(body, 3, 40, a.seed, iters)
+    print_table(rows)
+    by = {(r[0], r[1]): r for r in rows}
+    k0 = by[("0 mm", "KAMA")]
+    l0 = by[("0 mm", f"KAMA+LM{iters}")]
+    m0 = by[("0 mm, mean shape", f"KAMA+LM{iters}")]
+    m20 = by[("0 mm, mean shape", "KAMA+LM20")]
+    k20 = by[("20 mm", "KAMA")]
+    l20 = by[("20 mm", f"KAMA+LM{iters}")]
+    b20 = by[("20 mm", "SMPLify-Adam100")]
+    gain = 1 - l20[2]["mpjpe"] / k20[2]["mpjpe"]
+    print()
+    print(f"exact keypoints, KAMA+LM{iters}: MPJPE-24 {l0[2]['mpjpe']:.1f} mm, MPJPE-det {l0[2]['det']:.1f} mm, "
+          f"KP {l0[2]['kp']:.2f} mm (target <= 2 mm); mean shape: MPJPE-det {m0[2]['det']:.1f} mm, "
+          f"KP {m0[2]['kp']:.2f} mm (LM20: {m20[2]['det']:.1f} / {m20[2]['kp']:.2f} mm)")  # fmt: skip
+    print(f"20 mm noise: refinement vs KAMA alone MPJPE-24 {100 * gain:+.0f}% (target >= 15%); "
+          f"MPJPE-det {100 * (1 - l20[2]['det'] / k20[2]['det']):+.0f}%")  # fmt: skip
+    print(f"KAMA+LM{iters} p50 {l20[3]:.2f} ms (target <= 1 ms); SMPLify-style baseline p50 {b20[3]:.2f} ms "
+          f"-> {b20[3] / l20[3]:.0f}x faster (target >= 30x) at MPJPE-24 {l20[2]['mpjpe']:.1f} vs "
+          f"{b20[2]['mpjpe']:.1f} mm; exact KAMA alone KP {k0[2]['kp']:.1f} mm")  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
