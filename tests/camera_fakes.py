@@ -67,6 +67,8 @@ class FakeV4L2World:
                 self._dev = world.devices.get(index)
                 self._open = self._dev is not None and self._dev.plugged
                 self.props: dict = {}
+                self.api, self.params = api, list(params or [])
+                world.last_capture = self
                 if self._open:
                     self._dev.opens += 1
                     self._gen = self._dev.generation

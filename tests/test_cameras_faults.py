@@ -166,3 +166,37 @@ def test_missing_depthai_is_device_not_available(monkeypatch):
     with pytest.raises(DeviceNotAvailable, match="depthai"):
         cam.open()
     cam.close()
+
+
+# ------------------------------------------------------------------ settings and helpers
+def test_v4l2_applies_format_size_rate_and_one_frame_buffer(v4l2_world):
+    import cv2
+
+    v4l2_world.add("/dev/v4l/by-id/usb-cam-video-index0")
+    c = cfg(device="/dev/v4l/by-id/usb-cam-video-index0", width=800, height=600, fps=25, fourcc="MJPG",
+            read_timeout_s=0.7)
+    with open_camera(c) as cam:
+        assert cam.read(1.0) is not None
+    cap = v4l2_world.last_capture
+    assert cap.api == cv2.CAP_V4L2
+    params = dict(zip(cap.params[::2], cap.params[1::2], strict=True))
+    assert params[cv2.CAP_PROP_READ_TIMEOUT_MSEC] == 700
+    p = cap.props
+    assert p[cv2.CAP_PROP_FOURCC] == cv2.VideoWriter_fourcc(*"MJPG")
+    assert (p[cv2.CAP_PROP_FRAME_WIDTH], p[cv2.CAP_PROP_FRAME_HEIGHT], p[cv2.CAP_PROP_FPS]) == (800, 600, 25)
+    assert p[cv2.CAP_PROP_BUFFERSIZE] == 1
+
+
+def test_kernel_timestamp_conversion_and_backoff():
+    from mocapd.drivers.cameras.base import Backoff
+    from mocapd.drivers.cameras.v4l2 import device_ms_to_monotonic_ns
+
+    host = 5_000_000_000
+    assert device_ms_to_monotonic_ns(4990.0, host) == 4_990_000_000      # kernel time on our clock
+    assert device_ms_to_monotonic_ns(1.7e12, host) == host                # another clock: host time
+    assert device_ms_to_monotonic_ns(None, host) == host
+    b = Backoff(0.05, 0.3)
+    delays = [b.next_delay() for _ in range(6)]
+    assert delays == [0.05, 0.1, 0.2, 0.3, 0.3, 0.3]
+    b.reset()
+    assert b.next_delay() == 0.05
