@@ -288,6 +288,22 @@ class RefineConfig(Section):
     pose_eps: float = Field(0.01, ge=0, description="tolerance of the pose regulariser")
     w_pose_reg: float = Field(2.0, ge=0, description="weight of the pose regulariser")
     w_smooth: float = Field(0.05, ge=0, description="weight of the acceleration prior")
+    tau_decade_steps: float = Field(250000.0, gt=0, description="tau grows tenfold every this many steps")
+    arch: Literal["paper", "small", "tiny"] | None = Field(None, description="NeRF MLP: paper (8x256), small (4x128), tiny (3x64); unset = preset's")
+    n_rays: int | None = Field(None, gt=0, description="rays per step (unset = preset's)")
+    n_coarse: int | None = Field(None, gt=1, description="coarse samples per ray (unset = preset's; paper 64)")
+    n_fine: int | None = Field(None, ge=0, description="fine samples per ray (unset = preset's; paper 16)")
+    lr: float | None = Field(None, gt=0, description="network learning rate (unset = preset's; paper 5e-4)")
+    pose_lr: float | None = Field(None, gt=0, description="pose learning rate (unset = preset's)")
+    pose_start: int | None = Field(None, ge=0, description="poses stay fixed for this many steps (unset = preset's)")
+    pose_gate_psnr: float | None = Field(None, ge=0, description="poses move only once the photometric PSNR reaches this (dB)")
+    density_noise: float | None = Field(None, ge=0, description="std of the noise on raw density while training")
+    mask_dilate_px: int | None = Field(None, ge=0, description="rays are drawn inside person masks dilated by this")
+    cylinder_margin_m: float = Field(0.25, ge=0, description="ray bounds: cylinder around the joints, widened by this")
+    max_side: int | None = Field(None, gt=8, description="working image size, longer side in pixels (unset = preset's)")
+    max_frames: int | None = Field(None, gt=0, description="refine at most this many poses of a recording")
+    body: str = Field("open", description="body model for bone lengths and the write-back")
+    metrics_port: int | None = Field(None, ge=0, lt=65536, description="worker: serve refine metrics on this port (unset = none)")
 
 
 # --------------------------------------------------------------------- metrics

@@ -1,0 +1,338 @@
+"""The background refinement stage: a persistent job queue and its worker.
+
+Layout of ``queue_dir`` (plain files, survives restarts; every state change
+is an atomic rename within the folder)::
+
+    pending/<id>.json    submitted, waiting
+    running/<id>.json    taken by the worker (left there if the worker dies:
+                         the next worker resumes it from its checkpoint)
+    done/<id>.json       finished; holds the result (files, report)
+    failed/<id>.json     failed; holds the error
+    out/<id>/            the job's checkpoint, renders, report and outputs
+    status.json          the worker's live status (read by ``mocapd status``)
+    worker.lock          flock held by the one worker of this queue
+
+The worker (``mocapd refine worker``) runs at low priority (``os.nice``), takes
+jobs one at a time, oldest first, after resuming any interrupted job. With
+``refine.backend = "ray"`` it hands each job to a Ray cluster instead of
+running it itself; the job writes the same files either way (the cluster must
+see ``queue_dir``, e.g. on a shared file system).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import logging
+import os
+import socket
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from mocapd.daemon.errors import ConfigError, MocapError
+
+log = logging.getLogger("mocapd.refine")
+
+STATES = ("pending", "running", "done", "failed")
+STATUS_FILE = "status.json"
+
+
+def _atomic_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+@dataclass
+class Job:
+    id: str
+    input: str
+    state: str
+    created: float
+    options: dict
+    path: Path
+
+    @property
+    def stem(self) -> str:
+        return Path(self.input).name.split(".")[0]
+
+
+class RefineQueue:
+    """A folder-backed job queue (see the module docstring)."""
+
+    def __init__(self, queue_dir: str | Path):
+        self.dir = Path(queue_dir)
+        for s in (*STATES, "out"):
+            (self.dir / s).mkdir(parents=True, exist_ok=True)
+
+    # ------------------------------------------------------------ jobs
+    def submit(self, recording: str | Path, options: dict | None = None) -> Job:
+        """Queue a recording (or saved scene); returns the job. The input path is stored absolute."""
+        p = Path(recording).expanduser().resolve()
+        if not p.exists():
+            raise MocapError(f"refine: {p} does not exist")
+        jid = f"{time.strftime('%Y%m%d-%H%M%S')}-{p.name.split('.')[0]}-{uuid.uuid4().hex[:6]}"
+        data = {"id": jid, "input": str(p), "created": time.time(), "options": options or {}}
+        _atomic_json(self.dir / "pending" / f"{jid}.json", data)
+        log.info("queued %s as %s", p, jid)
+        return self._job(self.dir / "pending" / f"{jid}.json", "pending")
+
+    def _job(self, path: Path, state: str) -> Job:
+        d = json.loads(path.read_text())
+        return Job(d["id"], d["input"], state, float(d.get("created", 0)), d.get("options", {}), path)
+
+    def jobs(self, state: str | None = None) -> list[Job]:
+        """Jobs in one state (or all), oldest first."""
+        out = []
+        for s in [state] if state else STATES:
+            for p in (self.dir / s).glob("*.json"):
+                with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
+                    out.append(self._job(p, s))
+        return sorted(out, key=lambda j: (j.created, j.id))
+
+    def claim(self) -> Job | None:
+        """Move the oldest pending job to running/ (atomic: two workers never get one job)."""
+        for j in self.jobs("pending"):
+            dst = self.dir / "running" / j.path.name
+            try:
+                os.rename(j.path, dst)
+            except FileNotFoundError:
+                continue
+            return self._job(dst, "running")
+        return None
+
+    def out_dir(self, job: Job) -> Path:
+        return self.dir / "out" / job.id
+
+    def _move(self, job: Job, state: str, extra: dict) -> Job:
+        d = json.loads(job.path.read_text())
+        d.update(extra)
+        dst = self.dir / state / job.path.name
+        _atomic_json(job.path, d)
+        os.replace(job.path, dst)
+        return self._job(dst, state)
+
+    def finish(self, job: Job, result: dict) -> Job:
+        return self._move(job, "done", {"finished": time.time(), "result": result})
+
+    def fail(self, job: Job, error: str) -> Job:
+        return self._move(job, "failed", {"finished": time.time(), "error": error})
+
+    def result(self, job_id: str) -> dict | None:
+        p = self.dir / "done" / f"{job_id}.json"
+        return json.loads(p.read_text()).get("result") if p.exists() else None
+
+    # ------------------------------------------------------------ status
+    def write_status(self, **fields: Any) -> None:
+        st = self.read_status()
+        st.update(fields)
+        st["updated"] = time.time()
+        st["counts"] = {s: len(list((self.dir / s).glob("*.json"))) for s in STATES}
+        _atomic_json(self.dir / STATUS_FILE, st)
+
+    def read_status(self) -> dict:
+        with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
+            return json.loads((self.dir / STATUS_FILE).read_text())
+        return {}
+
+    @contextlib.contextmanager
+    def worker_lock(self):
+        """Hold the queue's worker lock (one worker per queue); raises MocapError if taken."""
+        fh = open(self.dir / "worker.lock", "a+")  # noqa: SIM115 - closed below
+        try:
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError as e:
+                raise MocapError(f"another refine worker holds {self.dir / 'worker.lock'}") from e
+            yield
+        finally:
+            fh.close()
+
+
+def status_lines(queue_dir: str | Path) -> list[str]:
+    """Human lines for ``mocapd status``: the worker's state and the queue counts."""
+    d = Path(queue_dir)
+    if not (d / STATUS_FILE).exists():
+        return []
+    st = RefineQueue(d).read_status()
+    c = st.get("counts", {})
+    age = time.time() - float(st.get("updated", 0))
+    lines = [f"refine: worker {st.get('state', '?')} (pid {st.get('pid', '?')}, {age:.0f} s ago), "
+             f"pending {c.get('pending', 0)}, running {c.get('running', 0)}, done {c.get('done', 0)}, "
+             f"failed {c.get('failed', 0)}"]
+    if st.get("job") and st.get("state") == "running":
+        lines.append(f"refine: job {st['job']} step {st.get('step', 0)}/{st.get('total', '?')}, "
+                     f"loss {st.get('loss', float('nan')):.4f}, PSNR {st.get('psnr', float('nan')):.1f} dB, "
+                     f"poses {'on' if st.get('pose_active') else 'off'}")
+    if st.get("last_result"):
+        r = st["last_result"]
+        lines.append(f"refine: last {r.get('job')}: PSNR {r.get('psnr_box_db', float('nan')):.1f} dB, "
+                     f"pose change {r.get('mean_joint_mm', float('nan')):.1f} mm")
+    return lines
+
+
+class RefineMetrics:
+    """Prometheus view of the queue status (served by the worker when refine.metrics_port is set)."""
+
+    def __init__(self, queue: RefineQueue):
+        from prometheus_client import CollectorRegistry
+
+        self.queue = queue
+        self.registry = CollectorRegistry(auto_describe=True)
+        self.registry.register(self)
+
+    def describe(self):
+        return []
+
+    def collect(self):
+        from prometheus_client.core import GaugeMetricFamily
+
+        st = self.queue.read_status()
+        jobs = GaugeMetricFamily("mocapd_refine_jobs", "refine jobs per state", labels=["state"])
+        for s in STATES:
+            jobs.add_metric([s], float(st.get("counts", {}).get(s, 0)))
+        yield jobs
+        total = float(st.get("total") or 0)
+        yield GaugeMetricFamily("mocapd_refine_progress", "fraction of the current job done",
+                                value=(float(st.get("step", 0)) / total) if total else 0.0)
+        yield GaugeMetricFamily("mocapd_refine_psnr_db", "photometric PSNR of the current job",
+                                value=float(st.get("psnr", 0.0) or 0.0))
+        r = st.get("last_result") or {}
+        yield GaugeMetricFamily("mocapd_refine_last_psnr_box_db", "PSNR in the person's box, last job",
+                                value=float(r.get("psnr_box_db", 0.0) or 0.0))
+        yield GaugeMetricFamily("mocapd_refine_last_pose_change_mm", "mean joint change, last job",
+                                value=float(r.get("mean_joint_mm", 0.0) or 0.0))
+
+
+# ---------------------------------------------------------------- backends
+class LocalBackend:
+    """Runs the job in this process."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+
+    def run(self, job: Job, out_dir: Path, progress) -> dict:
+        from mocapd.fitting.anerf.job import run_job
+
+        return run_job(job.input, out_dir, self.cfg, progress=progress, show_progress=False,
+                       overrides=job.options.get("overrides"))
+
+
+def _ray_run_job(input_path: str, out_dir: str, cfg_json: str, overrides: dict | None) -> dict:
+    """The Ray task: the same run_job, progress written to out_dir/progress.json."""
+    from mocapd.daemon.config import RefineConfig
+    from mocapd.fitting.anerf.job import run_job
+
+    cfg = RefineConfig.model_validate_json(cfg_json)
+    prog = Path(out_dir) / "progress.json"
+
+    def progress(step, total, info):
+        _atomic_json(prog, {"step": step, "total": total, **{k: v for k, v in info.items()
+                                                             if isinstance(v, int | float | bool)}})
+
+    return run_job(input_path, out_dir, cfg, progress=progress, show_progress=False, overrides=overrides)
+
+
+class RayBackend:
+    """Hands each job to a Ray cluster (``refine.ray_address``; None = start a local one)."""
+
+    def __init__(self, cfg, num_cpus: int | None = None):
+        try:
+            import ray
+        except ImportError as e:
+            raise ConfigError("refine.backend = \"ray\" needs the ray extra: pip install 'mocapd[ray]'") from e
+        self.ray = ray
+        self.cfg = cfg
+        if not ray.is_initialized():
+            kw: dict = {"address": cfg.ray_address} if cfg.ray_address else {"num_cpus": num_cpus or 1}
+            ray.init(include_dashboard=False, log_to_driver=False, **kw)
+        self._task = ray.remote(_ray_run_job)
+
+    def run(self, job: Job, out_dir: Path, progress) -> dict:
+        ref = self._task.options(num_gpus=1 if self.cfg.device == "cuda" else 0).remote(
+            job.input, str(out_dir), self.cfg.model_dump_json(), job.options.get("overrides"))
+        prog = out_dir / "progress.json"
+        while True:
+            ready, _ = self.ray.wait([ref], timeout=1.0)
+            with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
+                d = json.loads(prog.read_text())
+                progress(int(d.pop("step")), int(d.pop("total")), d)
+            if ready:
+                return self.ray.get(ref)
+
+
+def make_backend(cfg):
+    return RayBackend(cfg) if cfg.backend == "ray" else LocalBackend(cfg)
+
+
+# ---------------------------------------------------------------- worker
+def lower_priority(nice: int) -> int:
+    """Raise this process's niceness to at least ``nice``; returns the new value."""
+    cur = os.nice(0)
+    return os.nice(nice - cur) if nice > cur else cur
+
+
+class RefineWorker:
+    """Takes jobs one at a time: interrupted ones first, then pending, oldest first."""
+
+    def __init__(self, cfg, queue: RefineQueue | None = None, backend=None):
+        self.cfg = cfg
+        self.queue = queue or RefineQueue(cfg.queue_dir)
+        self.backend = backend
+        self.stop = threading.Event()
+
+    def _progress(self, job: Job):
+        def cb(step: int, total: int, info: dict) -> None:
+            self.queue.write_status(state="running", job=job.id, step=step, total=total,
+                                    loss=info.get("loss"), psnr=info.get("ema_psnr", info.get("psnr")),
+                                    pose_active=bool(info.get("pose_active")))
+        return cb
+
+    def run_one(self, job: Job) -> Job:
+        out = self.queue.out_dir(job)
+        self.queue.write_status(state="running", job=job.id, step=0, total=None, pid=os.getpid(),
+                                host=socket.gethostname())
+        log.info("refining %s (%s)", job.id, job.input)
+        if self.backend is None:
+            self.backend = make_backend(self.cfg)
+        try:
+            res = self.backend.run(job, out, self._progress(job))
+        except Exception as e:  # a failed job must not take the worker down
+            log.exception("refine job %s failed", job.id)
+            done = self.queue.fail(job, f"{type(e).__name__}: {e}")
+            self.queue.write_status(state="idle", job=None)
+            return done
+        done = self.queue.finish(job, res)
+        rep = res.get("report", {})
+        self.queue.write_status(state="idle", job=None, last_result={
+            "job": job.id, "psnr_box_db": rep.get("psnr_box_db"),
+            "mean_joint_mm": rep.get("pose_change", {}).get("mean_joint_mm"), "files": res.get("files")})
+        log.info("refined %s: %s", job.id, res.get("files"))
+        return done
+
+    def run(self, once: bool = False, poll_s: float = 2.0) -> int:
+        """Work until stopped (or, with once, until the queue is empty). Returns jobs handled."""
+        lower_priority(self.cfg.nice)
+        n = 0
+        with self.queue.worker_lock():
+            self.queue.write_status(state="idle", pid=os.getpid(), job=None, host=socket.gethostname())
+            for job in self.queue.jobs("running"):  # a previous worker died mid-job: resume it
+                log.info("resuming interrupted job %s", job.id)
+                self.run_one(job)
+                n += 1
+            while not self.stop.is_set():
+                job = self.queue.claim()
+                if job is None:
+                    if once:
+                        break
+                    self.stop.wait(poll_s)
+                    continue
+                self.run_one(job)
+                n += 1
+            self.queue.write_status(state="stopped", job=None)
+        return n

@@ -1,0 +1,225 @@
+"""One refinement job: a recording (or a saved scene) in, refined files out.
+
+``run_job(input, out_dir, cfg)`` builds the :class:`RefineScene` from the
+recording (frames of every camera matched to the realtime ``/pose``, masks,
+calibration, background), trains (resuming a checkpoint in ``out_dir``), and
+writes, atomically:
+
+- ``<stem>.refined.mcap`` — a copy of the recording plus the refined poses on
+  ``/pose_refined`` (each frame keeps its own betas and scale);
+- ``<stem>.refined.npz`` (AMASS) and ``<stem>.refined.bvh``;
+- ``report.json`` and ``renders/*.png``.
+
+A job's result is a function of its input and settings only, so the local
+worker and a Ray worker write the same files.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from mocapd.daemon.errors import RecordingError
+from mocapd.fitting.anerf.scene import RefineScene, estimate_background, mask_from_joints, scale_camera
+
+log = logging.getLogger(__name__)
+
+REFINED_TOPIC = "/pose_refined"
+
+
+def _identity_camera(cam):
+    return cam.with_pose(np.eye(3), np.zeros(3))
+
+
+def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_topic: str = "/pose",
+                         max_frames: int | None = None, cameras: list[str] | None = None,
+                         match_tol_ms: float = 20.0) -> RefineScene:
+    """Build the scene of a recording: each realtime pose with the frames of every
+    camera within match_tol_ms of it, resized so the longer side is ≤ max_side.
+
+    Masks: the recording's person masks when perception stored them, else bone
+    capsules drawn around the realtime pose's joints (radius 0.15 m), which
+    the trainer dilates further. Raises RecordingError when poses or frames are missing."""
+    from mocapd.drivers.recording import read_recording
+    from mocapd.fitting import load_body_model
+
+    rec = read_recording(path)
+    poses = sorted(rec.poses.get(pose_topic, []), key=lambda p: p.timestamp_ns)
+    poses = [p for p in poses if np.isfinite(p.pose_aa).all() and p.tracking != "lost"]
+    if not poses:
+        raise RecordingError(f"{path}: no poses on {pose_topic} to refine")
+    if max_frames and len(poses) > max_frames:
+        poses = poses[:max_frames]
+    names = [c for c in (cameras or rec.cameras) if rec.frames.get(c)]
+    if not names:
+        raise RecordingError(f"{path}: no camera frames")
+    frame_kind = poses[0].frame
+    body = body or load_body_model(getattr(cfg, "body", None) or "open")
+    F, C = len(poses), len(names)
+    ts = np.array([p.timestamp_ns for p in poses], np.int64)
+    # camera models at the working resolution
+    cams, per_cam = [], []
+    for n in names:
+        frames = rec.frames[n]
+        cm = rec.calibration.get(n) or frames[0].camera_model
+        if cm is None:
+            raise RecordingError(f"{path}: camera {n} has no calibration")
+        if frame_kind.startswith("camera:"):
+            if frame_kind != f"camera:{n}":
+                continue  # poses in another camera's frame: that view cannot be used
+            cm = _identity_camera(cm)
+        w, h = frames[0].size_wh
+        s = min(1.0, max_side / max(w, h))
+        cams.append(scale_camera(cm, s, (max(1, round(w * s)), max(1, round(h * s)))))
+        per_cam.append(frames)
+    if not cams:
+        raise RecordingError(f"{path}: poses are in {frame_kind}, which no camera matches")
+    C = len(cams)
+    W, H = cams[0].size_wh
+    images = np.zeros((F, C, H, W, 3), np.uint8)
+    masks = np.zeros((F, C, H, W), bool)
+    valid = np.zeros((F, C), bool)
+    kp_masks = {n: {k.timestamp_ns: k.mask for k in rec.keypoints.get(n, []) if k.mask is not None} for n in names}
+    for c, (cam, frames) in enumerate(zip(cams, per_cam)):
+        fts = np.array([fr.timestamp_ns for fr in frames], np.int64)
+        for f, p in enumerate(poses):
+            i = int(np.argmin(np.abs(fts - p.timestamp_ns)))
+            if abs(int(fts[i]) - int(p.timestamp_ns)) > match_tol_ms * 1e6:
+                continue
+            img = frames[i].image_bgr
+            if img.shape[1] != W or img.shape[0] != H:
+                img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+            images[f, c] = img[..., ::-1]
+            km = kp_masks.get(cam.name, {}).get(frames[i].timestamp_ns)
+            if km is not None:
+                masks[f, c] = cv2.resize(km.astype(np.float32), (W, H)) > 0.5
+            else:
+                masks[f, c] = mask_from_joints(cam, p.joints_m, np.asarray(body.parents), radius_m=0.15)
+            valid[f, c] = True
+    if not valid.any():
+        raise RecordingError(f"{path}: no frame matches a pose within {match_tol_ms} ms")
+    bg = np.stack([estimate_background(images[valid[:, c], c], masks[valid[:, c], c], dilate_px=max(4, H // 40))
+                   for c in range(C)])
+    betas = np.stack([p.betas for p in poses])
+    return RefineScene(
+        images=images, masks=masks, valid=valid, cameras=cams, background=bg,
+        pose_aa=np.stack([p.pose_aa for p in poses]), trans=np.stack([p.trans_m for p in poses]),
+        betas=betas, scale=np.array([p.scale for p in poses]),
+        rest_joints=np.stack([body.rest_joints(b) for b in betas]), timestamps_ns=ts,
+        parents=np.asarray(body.parents, np.int64), fps=_fps(ts),
+        meta={"source": str(path), "pose_topic": pose_topic, "frame": frame_kind, "cameras": [c.name for c in cams],
+              "seqs": [int(p.seq) for p in poses], "body": getattr(body, "name", "")},
+    )
+
+
+def _fps(ts: np.ndarray) -> float:
+    if ts.size < 2:
+        return 30.0
+    dt = float(np.median(np.diff(ts))) / 1e9
+    return 1.0 / dt if dt > 0 else 30.0
+
+
+def refined_poses(scene: RefineScene, refined: dict, body=None) -> list:
+    """BodyPose per frame from the trainer's result; betas/scale stay each frame's own."""
+    from mocapd.fitting.types import BodyPose
+
+    out = []
+    frame = scene.meta.get("frame", "world")
+    seqs = scene.meta.get("seqs") or list(range(scene.n_frames))
+    for f in range(scene.n_frames):
+        aa, tr, b, s = refined["pose_aa"][f], refined["trans"][f], scene.betas[f], float(scene.scale[f])
+        if body is not None:
+            joints = body.joints(aa.reshape(72), b, tr[None], s)[0]
+            kps = body.keypoints(aa.reshape(72), b, tr[None], s)[0]
+        else:
+            joints = refined["joints"][f]
+            kps = np.full((26, 3), np.nan)
+        out.append(BodyPose(timestamp_ns=int(scene.timestamps_ns[f]), pose_aa=aa, betas=b, trans_m=tr, scale=s,
+                            joints_m=joints, keypoints_m=kps, frame=frame, seq=int(seqs[f])))
+    return out
+
+
+def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None, fps: float) -> dict[str, str]:
+    """Refined MCAP copy (when there is a recording), AMASS npz and BVH; returns their paths."""
+    from mocapd.drivers.outputs.amass import AmassWriter
+    from mocapd.drivers.outputs.bvh import BvhWriter
+
+    files: dict[str, str] = {}
+    npz = out_dir / f"{stem}.refined.npz"
+    aw = AmassWriter(npz, fps=fps)
+    bvh_tmp = out_dir / f"{stem}.refined.bvh.tmp"
+    bw = BvhWriter(bvh_tmp, fps=fps)
+    for p in poses:
+        aw.write(p)
+        bw.write(p)
+    aw.close()
+    bw.close()
+    os.replace(bvh_tmp, out_dir / f"{stem}.refined.bvh")
+    files["amass"] = str(npz)
+    files["bvh"] = str(out_dir / f"{stem}.refined.bvh")
+    if recording is not None and recording.suffix == ".mcap":
+        from mocapd.drivers.recording import McapRecorder, iter_recording
+
+        dst = out_dir / f"{stem}.refined.mcap"
+        tmp = out_dir / f"{stem}.refined.mcap.tmp"
+        w = McapRecorder(tmp, metadata={"refined_from": str(recording), "refined_topic": REFINED_TOPIC})
+        try:
+            for m in iter_recording(recording):
+                if m.topic == REFINED_TOPIC or m.topic.startswith(REFINED_TOPIC + "/"):
+                    continue  # a re-refined recording replaces the old result
+                w._write(m.topic, m.schema, m.payload, m.log_time_ns)
+            for p in poses:
+                w.write_pose(p, topic=REFINED_TOPIC)
+        finally:
+            w.close()
+        os.replace(tmp, dst)
+        files["mcap"] = str(dst)
+    return files
+
+
+def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | None = None,
+            progress: Callable[[int, int, dict], None] | None = None, show_progress: bool = True,
+            overrides: dict | None = None, body=None, stop_at: int | None = None) -> dict:
+    """Run one job to completion (resuming a checkpoint in out_dir). input_path:
+    an .mcap recording or a saved scene (.npz). Returns the result dict that is
+    also written as ``result.json``; with stop_at, stops early (tests)."""
+    import torch
+
+    from mocapd.fitting.anerf.trainer import ANeRFTrainer, pick_device, settings_from_config
+
+    input_path = Path(input_path)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    settings, max_side = settings_from_config(cfg, **(overrides or {}))
+    if input_path.suffix == ".npz":
+        scene = RefineScene.load(input_path)
+    else:
+        if body is None:
+            from mocapd.fitting import load_body_model
+
+            body = load_body_model("open")
+        scene = scene_from_recording(input_path, cfg, max_side, body=body,
+                                     max_frames=getattr(cfg, "max_frames", None))
+    dev = pick_device(device or cfg.device)
+    if dev.type == "cpu":
+        torch.set_num_threads(max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
+    trainer = ANeRFTrainer(scene, settings, out, device=dev, progress=progress)
+    rep = trainer.train(show_progress=show_progress, stop_at=stop_at)
+    if not rep.get("iters"):
+        return {"finished": False, "step": rep.get("step")}
+    stem = input_path.name.split(".")[0]
+    poses = refined_poses(scene, trainer.refined(), body)
+    files = write_outputs(out, stem, poses, input_path, scene.fps)
+    result = {"finished": True, "input": str(input_path), "report": {k: v for k, v in rep.items() if k != "settings"},
+              "files": files, "frames": scene.n_frames, "cameras": [c.name for c in scene.cameras],
+              "device": str(dev)}
+    tmp = out / "result.json.tmp"
+    tmp.write_text(json.dumps(result, indent=2))
+    os.replace(tmp, out / "result.json")
+    return result

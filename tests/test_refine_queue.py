@@ -1,0 +1,165 @@
+"""The background refinement stage: persistent queue, worker, resume after a kill, CLI, Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from mocapd.daemon.config import RefineConfig  # noqa: E402
+from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines  # noqa: E402
+
+pytestmark = pytest.mark.torch
+
+# a few very small steps: these tests are about the plumbing, not the fit
+TINY = {"iters": 6, "n_rays": 48, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 3,
+        "pose_start": 2, "pose_gate_psnr": 0.0, "eval_images": 1}
+
+
+@pytest.fixture(scope="module")
+def scene_file(tmp_path_factory):
+    from mocapd.fitting.anerf.toy import make_toy_scene
+
+    scene, _, _ = make_toy_scene(n_frames=4, n_cameras=2, size_wh=(20, 20))
+    p = tmp_path_factory.mktemp("scene") / "toy.npz"
+    scene.save(p)
+    return p
+
+
+def _cfg(tmp_path, **kw) -> RefineConfig:
+    return RefineConfig(queue_dir=str(tmp_path / "q"), preset="cpu", device="cpu", nice=0, **kw)
+
+
+def _submit(q: RefineQueue, scene_file: Path):
+    return q.submit(scene_file, {"overrides": TINY})
+
+
+def test_queue_survives_restarts_and_claims_atomically(tmp_path, scene_file):
+    q = RefineQueue(tmp_path / "q")
+    a = _submit(q, scene_file)
+    time.sleep(0.01)
+    b = _submit(q, scene_file)
+    q2 = RefineQueue(tmp_path / "q")  # "restart": a new object on the same folder
+    assert [j.id for j in q2.jobs("pending")] == [a.id, b.id]
+    j = q2.claim()
+    assert j.id == a.id and j.state == "running"
+    assert [x.id for x in q.jobs("running")] == [a.id]
+    assert q.claim().id == b.id and q.claim() is None
+    q.fail(j, "boom")
+    assert json.loads((tmp_path / "q" / "failed" / f"{a.id}.json").read_text())["error"] == "boom"
+    with pytest.raises(Exception):
+        q.submit(tmp_path / "missing.mcap")
+
+
+def test_worker_runs_jobs_and_reports_status(tmp_path, scene_file):
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = _submit(q, scene_file)
+    n = RefineWorker(cfg, q).run(once=True)
+    assert n == 1
+    res = q.result(job.id)
+    assert res and res["finished"]
+    amass = np.load(res["files"]["amass"])
+    assert amass["poses"].shape == (4, 72) and np.isfinite(amass["poses"]).all()
+    assert Path(res["files"]["bvh"]).read_text().startswith("HIERARCHY")
+    out = q.out_dir(job)
+    assert (out / "report.json").exists() and list((out / "renders").glob("*.png"))
+    st = q.read_status()
+    assert st["state"] == "stopped" and st["counts"]["done"] == 1
+    assert "done 1" in status_lines(cfg.queue_dir)[0]
+    # one worker per queue
+    with q.worker_lock(), pytest.raises(Exception, match="another refine worker"):
+        RefineWorker(cfg, q).run(once=True)
+
+
+def test_interrupted_job_is_resumed_with_identical_results(tmp_path, scene_file):
+    from mocapd.fitting.anerf.job import run_job
+
+    # reference: uninterrupted
+    ref = run_job(scene_file, tmp_path / "ref", _cfg(tmp_path), overrides=TINY, show_progress=False)
+    # a worker died after 2 steps: its job is in running/ with a checkpoint
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = _submit(q, scene_file)
+    job = q.claim()
+    partial = run_job(job.input, q.out_dir(job), cfg, overrides=TINY, show_progress=False, stop_at=2)
+    assert partial == {"finished": False, "step": 2}
+    RefineWorker(cfg, q).run(once=True)
+    res = q.result(job.id)
+    a, b = np.load(ref["files"]["amass"]), np.load(res["files"]["amass"])
+    assert np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])
+
+
+@pytest.mark.slow
+def test_foreground_job_resumes_bit_for_bit_after_sigkill(tmp_path, scene_file):
+    over = dict(TINY, iters=40, ckpt_every=5, render_every=0)
+    cfg_file = tmp_path / "refine.toml"
+    cfg_file.write_text("[refine]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in over.items()
+                                                 if k in RefineConfig.model_fields) + "\n")
+    cmd = [sys.executable, "-m", "mocapd.daemon.cli", "refine", str(scene_file), "--config", str(cfg_file),
+           "--device", "cpu", "--no-progress"]
+    from mocapd.fitting.anerf.job import run_job
+
+    # the test's own reference run (same settings, uninterrupted)
+    from mocapd.daemon.config import load_config
+
+    ref = run_job(scene_file, tmp_path / "ref", load_config(cfg_file).refine.model_copy(update={"device": "cpu"}),
+                  show_progress=False)
+    out = tmp_path / "killed"
+    p = subprocess.Popen(cmd + ["--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ck = out / "checkpoint.pt"
+    t0 = time.time()
+    while not ck.exists() and time.time() - t0 < 60 and p.poll() is None:
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert ck.exists() and not (out / "result.json").exists()
+    r = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    a, b = np.load(ref["files"]["amass"]), np.load(out / "toy.refined.npz")
+    assert np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])
+
+
+def test_cli_help_and_status(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "refine", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "worker" in r.stdout
+    cfg_file = tmp_path / "c.toml"
+    cfg_file.write_text(f'[refine]\nqueue_dir = "{tmp_path / "q"}"\n')
+    r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "refine", "status", "-c", str(cfg_file)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0 and "no worker" in r.stdout
+
+
+@pytest.mark.slow
+def test_ray_backend_writes_the_same_files(tmp_path, scene_file):
+    ray = pytest.importorskip("ray")
+    from mocapd.daemon.refine_queue import LocalBackend, RayBackend
+
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    j1 = _submit(q, scene_file)
+    RefineWorker(cfg, q, backend=LocalBackend(cfg)).run(once=True)
+    cfg2 = _cfg(tmp_path / "r", backend="ray")
+    q2 = RefineQueue(cfg2.queue_dir)
+    j2 = _submit(q2, scene_file)
+    try:
+        RefineWorker(cfg2, q2, backend=RayBackend(cfg2, num_cpus=1)).run(once=True)
+    finally:
+        ray.shutdown()
+    r1, r2 = q.result(j1.id), q2.result(j2.id)
+    assert r2 and r2["finished"]
+    assert Path(r1["files"]["bvh"]).read_bytes() == Path(r2["files"]["bvh"]).read_bytes()
+    a, b = np.load(r1["files"]["amass"]), np.load(r2["files"]["amass"])
+    assert sorted(a.files) == sorted(b.files)
+    for k in a.files:
+        assert np.array_equal(a[k], b[k]), k
+    assert r1["report"]["pose_change"] == r2["report"]["pose_change"]
