@@ -47,6 +47,7 @@ from mocapd.fitting.types import N_KP, BodyPose, Keypoints2p5D, Keypoints3D
 log = logging.getLogger(__name__)
 
 _POLL_S = 0.2  # how often idle stage threads look at their stop flags
+_DEAD_S = 0.5  # live multi-view: a camera silent this long no longer holds frame sets back
 
 
 # ------------------------------------------------------------------ components
@@ -371,6 +372,8 @@ class _CameraWorker:
         self.ended = False
         self.last_frame_mono = 0.0
         self.last_ts: int | None = None
+        self.pending_ts: int | None = None  # frame waiting in the perception slot
+        self.inflight_ts: int | None = None  # frame in perception
         self.detector = None
         self._threads: list[threading.Thread] = []
 
@@ -447,6 +450,7 @@ class _CameraWorker:
                 self.last_frame_mono = time.monotonic()
                 p._frame_arrived()
                 live = abs(now - f.timestamp_ns) < 5_000_000_000
+                self.pending_ts = f.timestamp_ns
                 try:
                     self.box.put((f, Trace(f.timestamp_ns, now, live)))
                 except Closed:
@@ -472,6 +476,9 @@ class _CameraWorker:
             if p._abort.is_set():
                 continue
             f, trace = item
+            self.inflight_ts = f.timestamp_ns
+            if self.pending_ts == f.timestamp_ns:
+                self.pending_ts = None
             p._skew_gate(self.name, f.timestamp_ns)
             trace.pick_ns = time.monotonic_ns()
             t0 = time.perf_counter()
@@ -492,6 +499,8 @@ class _CameraWorker:
                 p._fusion_box.put(self.name, _View(f, kp, trace))
             except Closed:
                 break
+            finally:
+                self.inflight_ts = None
         p._skew_done(self.name)
         try:  # tells fusion this camera has no more views (after its last one was taken)
             p._fusion_box.put(self.name, _EOS)
@@ -564,6 +573,7 @@ class Pipeline:
         self._skew_cv = threading.Condition()
         self._skew_latest: dict[str, int] = {}
         self._skew_finished: set[str] = set()
+        self._progress: int | None = None
         self._fit_box: Mailbox = Mailbox("fit", lossless=lossless)
         self._threads: list[threading.Thread] = []
         self.fitter = None
@@ -713,6 +723,23 @@ class Pipeline:
             self._skew_finished.add(name)
             self._skew_cv.notify_all()
 
+    def _live_progress(self) -> int | None:
+        """Capture time up to which every live camera has handed over all its views.
+
+        Per camera: the frame in perception or waiting for it, else the last
+        frame captured. A set older than this minus the set wait will get no
+        more views. Cameras silent for ``_DEAD_S`` do not hold sets back."""
+        now = time.monotonic()
+        prog = []
+        for w in self.workers.values():
+            if w.last_ts is None or now - w.last_frame_mono > _DEAD_S or w.ended:
+                continue
+            busy = [t for t in (w.inflight_ts, w.pending_ts) if t is not None]
+            prog.append(min(busy) if busy else w.last_ts)
+        if prog:
+            return min(prog)
+        return max((w.last_ts for w in self.workers.values() if w.last_ts is not None), default=None)
+
     def _perception_done(self, name: str) -> None:
         with self._lock:
             self._perc_alive.discard(name)
@@ -729,6 +756,7 @@ class Pipeline:
         wait_s = _POLL_S if self._grouper is None else max(self.cfg.rig.max_set_wait_ms * 0.5e-3, 0.005)
         try:
             while True:
+                self._progress = self._live_progress()  # before taking views (see _live_progress)
                 items = self._fusion_box.get_all(wait_s)
                 if not items and self._fusion_box.drained:
                     break
@@ -747,11 +775,9 @@ class Pipeline:
                     for cam, v in views.items():
                         pending[(cam, v.frame.seq)] = v
                         latest[cam] = v.frame.timestamp_ns
-                        self._live_ts = v.trace.live_clock
-                        if self.data_time or not v.trace.live_clock:
-                            self._grouper.push(v.frame, now_ns=v.frame.timestamp_ns)
-                        else:
-                            self._grouper.push(v.frame)
+                        # the grouper runs on capture time: a view arrives after its
+                        # perception, which may take longer than the set wait
+                        self._grouper.push(v.frame, now_ns=v.frame.timestamp_ns)
                     sets = self._poll_sets(pending, latest, finished, final=False)
                 for s in sets:
                     seq += 1
@@ -772,10 +798,10 @@ class Pipeline:
             if None in alive:  # a camera has not delivered yet: its first frame may belong here
                 return []
             now = min(alive) if alive else max(latest.values(), default=0)
-        elif getattr(self, "_live_ts", True):
-            now = time.monotonic_ns()
-        else:  # realtime replay of files stamped with their own time
-            now = max(latest.values(), default=0)
+        else:
+            now = self._progress
+            if now is None:
+                return []
         out = []
         for fs in self._grouper.poll(now):
             views: dict[str, _View | None] = {}

@@ -35,6 +35,7 @@ class FakeRig:
         self.unplugged: set[str] = set()
         self.opens = collections.Counter()
         self.lock = threading.Lock()
+        self.t0_ns = time.monotonic_ns()
 
     def open_camera(self, cfg, model=None):
         return FakeCamera(self, cfg.name, model)
@@ -46,7 +47,6 @@ class FakeCamera:
         self.seq = 0
         self.is_open = False
         self.eof = False
-        self._next = None
         self.stats = {"reconnects": 0, "failures": 0}
 
     def open(self):
@@ -54,7 +54,9 @@ class FakeCamera:
             raise DeviceNotAvailable(f"{self.name}: no such device")
         self.rig.opens[self.name] += 1
         self.is_open = True
-        self._next = time.monotonic()
+        if not self.rig.file_time:  # live cameras tick together on the rig's clock (synchronised)
+            period = 1e9 / self.rig.fps
+            self.seq = max(self.seq, int((time.monotonic_ns() - self.rig.t0_ns) / period) + 1)
         return self
 
     def read(self, timeout: float):
@@ -64,12 +66,20 @@ class FakeCamera:
         if self.rig.n_frames is not None and self.seq >= self.rig.n_frames:
             self.eof = True
             return None
-        if not self.rig.file_time:
-            delay = self._next - time.monotonic()
+        period = 1e9 / self.rig.fps
+        if self.rig.file_time:
+            ts = int(self.seq * period)
+        else:
+            ts = self.rig.t0_ns + int(self.seq * period)
+            delay = (ts - time.monotonic_ns()) / 1e9
+            if delay > timeout:
+                time.sleep(timeout)
+                return None
             if delay > 0:
-                time.sleep(min(delay, timeout))
-            self._next = max(self._next + 1.0 / self.rig.fps, time.monotonic() - 0.05)
-        ts = int(self.seq * 1e9 / self.rig.fps) if self.rig.file_time else time.monotonic_ns()
+                time.sleep(delay)
+            elif delay < -0.05:  # fell behind (slow reader): skip to now, like a sensor
+                self.seq = int((time.monotonic_ns() - self.rig.t0_ns) / period)
+                ts = self.rig.t0_ns + int(self.seq * period)
         img = np.full((H, W, 3), self.seq % 256, np.uint8)
         f = Frame(self.name, img, ts, seq=self.seq, camera_model=self.camera_model,
                   meta=self.rig.meta_fn(self.name, self.seq))

@@ -356,3 +356,31 @@ def test_a_failing_start_stops_what_it_started():
     with pytest.raises(ModelError):
         pipe.start()
     assert sink.safe_state  # the sink had started: it was stopped again
+
+
+@pytest.mark.parametrize("grouper", ["fake", "real"])
+def test_live_views_slower_than_the_set_wait_still_join_their_set(grouper):
+    from daemon_fakes import FakeDetector
+
+    calls = {"cam0": 0, "cam1": 0, "cam2": 0}
+
+    class Uneven(FakeDetector):
+        def process(self, frame):
+            time.sleep({"cam0": 0.0, "cam1": 0.06, "cam2": 0.03}[frame.camera])  # > max_set_wait_ms 40
+            calls[frame.camera] += 1
+            return super().process(frame)
+
+    names = ["cam0", "cam1", "cam2"]
+    fitter = FakeFitter()
+    comp = make_components(FakeRig(fps=30), [FakeSink(queue_len=1000)], fitter, calibration_for(names))
+    comp.make_detector = Uneven
+    if grouper == "real":
+        comp.make_grouper = pytest.importorskip("mocapd.drivers.cameras.grouping").FrameGrouper
+    pipe = Pipeline(config(3, calibrated=True), comp)
+    pipe.start()
+    assert wait_until(lambda: len(fitter.fits) > 20, 10)
+    pipe.stop(3)
+    with_cam1 = sum(1 for f in fitter.fits if "cam1" in f[1])
+    # cam1 drops frames (it is slow), but every view it does make is fused with its set
+    assert with_cam1 >= calls["cam1"] - 3 and with_cam1 > 5
+    assert all(len(f[1]) >= 2 for f in fitter.fits[2:])
