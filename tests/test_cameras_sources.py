@@ -11,7 +11,7 @@ import pytest
 
 from mocapd.daemon.config import CameraConfig
 from mocapd.drivers.cameras import open_camera
-from mocapd.drivers.cameras.raster import rasterize
+from mocapd.drivers.cameras.raster import rasterize, winding_sign
 from mocapd.drivers.cameras.synthetic import motion
 from tests.camera_fakes import FakeOakWorld, make_fake_depthai
 
@@ -80,6 +80,35 @@ def test_rasterizer_zbuffer_and_perspective_depth():
     _, depth, _ = rasterize(uv, np.array([1.0, 3.0, 1.0]), np.array([[0, 1, 2]]), np.ones((3, 3)), (100, 100))
     w = 50 / 99
     assert depth[0, 50] == pytest.approx(1 / ((1 - w) / 1.0 + w / 3.0), rel=1e-5)
+
+
+def _sphere(n=400, seed=0):
+    from scipy.spatial import ConvexHull
+
+    v = np.random.default_rng(seed).normal(size=(n, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    f = ConvexHull(v).simplices.copy()
+    outward = np.einsum("ij,ij->i", np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), v[f[:, 0]]) > 0
+    f[~outward] = f[~outward][:, ::-1]                         # orient every face outward (CCW)
+    return v, f
+
+
+def test_backface_culling_is_exact_on_closed_meshes_only():
+    v, f = _sphere()
+    assert winding_sign(v, f) == -1 and winding_sign(v, f[:, ::-1]) == 1
+    bad = f.copy()
+    bad[0] = bad[0][::-1]
+    assert winding_sign(v, bad) == 0                            # one flipped face: no culling
+    assert winding_sign(v, f[5:]) == 0                          # a hole: no culling
+    cam = v * 0.5 + [0.1, -0.05, 3.0]
+    uv = cam[:, :2] / cam[:, 2:] * 300 + [160, 120]
+    col = np.random.default_rng(1).uniform(0, 255, (len(v), 3))
+    full = rasterize(uv, cam[:, 2], f, col, (320, 240))
+    culled = rasterize(uv, cam[:, 2], f, col, (320, 240), cull=-1)
+    assert np.array_equal(full[2], culled[2]) and np.array_equal(full[1], culled[1])
+    assert np.array_equal(full[0], culled[0])
+    wrong = rasterize(uv, cam[:, 2], f, col, (320, 240), cull=1)   # the far side only
+    assert (wrong[1] > full[1])[full[2] >= 0].mean() > 0.95
 
 
 # ------------------------------------------------------------- synthetic

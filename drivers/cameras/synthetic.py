@@ -28,7 +28,7 @@ import numpy as np
 
 from mocapd.daemon.errors import ModelError
 from mocapd.drivers.cameras.files import _TimelineSource
-from mocapd.drivers.cameras.raster import rasterize, vertex_normals
+from mocapd.drivers.cameras.raster import rasterize, vertex_normals, winding_sign
 
 log = logging.getLogger("mocapd.cameras")
 
@@ -124,6 +124,7 @@ class SyntheticCamera(_TimelineSource):
         self._bg = None
         self._index = 0
         self._colors = None
+        self._cull = 0
 
     def _default_model(self):
         from mocapd.calibration.camera import CameraModel
@@ -136,6 +137,7 @@ class SyntheticCamera(_TimelineSource):
     def _open_internal(self) -> None:
         if self.body is None:
             self.body = self._body_arg if self._body_arg is not None else load_body(self.cfg.path)
+            self._cull = winding_sign(self.body.v_template, self.body.faces)
             part = np.asarray(self.body.weights).argmax(1)
             self._colors = PART_COLORS[part % len(PART_COLORS)]
         if self._given_model is None and self._device_model is None:
@@ -157,7 +159,7 @@ class SyntheticCamera(_TimelineSource):
         view = -v_cam / np.maximum(np.linalg.norm(v_cam, axis=1, keepdims=True), 1e-9)
         shade = 0.35 + 0.65 * np.abs((n_cam * view).sum(1))
         img, depth, fid = rasterize(uv, v_cam[:, 2], body.faces, self._colors * shade[:, None],
-                                    cam.size_wh, self._bg)
+                                    cam.size_wh, self._bg, cull=self._cull)
         kp_cam = cam.world_to_cam(kp)
         kp_uv = cam.project_cam(kp_cam)
         w, h = cam.size_wh
