@@ -24,9 +24,10 @@ Methods (``method=``):
   bones' roots combined by a weighted median.
 
 Measured on the Pose2Sim demo against a four-view triangulation (stature
-1.70 m assumed, all 4 views x 100 frames): root-depth error 4.5 % with
+1.70 m assumed, all 4 views x 100 frames): root-depth error 1.9 % with
 BlazePose's relative z (scaled by the spec's measured ``depth_scale``) against
-8.1 % with its world landmarks; root-relative keypoint error 114 vs 124 mm.
+3.4 % with its world landmarks, root-relative keypoint error 110 vs 114 mm
+(open body's bones; with the anthropometric table 4.5 % vs 8.1 %).
 So "auto" uses the relative depth (tests/test_perception_real.py re-measures it).
 
 A depth sensor's metric depth at the root (``root_depth_m``, or ``depth_m`` —
@@ -62,7 +63,9 @@ REF_BONES = (
 # Control of Human Movement", segment lengths after Drillis & Contini):
 # trunk side = shoulder height 0.818 − hip height 0.530; thigh 0.245; shank 0.246;
 # upper arm 0.186; forearm 0.146.
-ANTHROPOMETRIC_FRACTIONS = np.array([0.288, 0.288, 0.245, 0.245, 0.246, 0.246, 0.186, 0.186, 0.146, 0.146])
+ANTHROPOMETRIC_FRACTIONS = np.array(
+    [0.288, 0.288, 0.245, 0.245, 0.246, 0.246, 0.186, 0.186, 0.146, 0.146]
+)
 # a depth sensor sees the body's surface; the pelvis keypoint is about this far behind it
 SURFACE_TO_ROOT_M = 0.10
 
@@ -85,7 +88,9 @@ def _body_fractions(body: str = "open") -> tuple[np.ndarray, str]:
         return ANTHROPOMETRIC_FRACTIONS.copy(), "anthropometric table"
 
 
-def reference_bone_lengths(stature_m: float = DEFAULT_STATURE_M, body: str | None = "open") -> np.ndarray:
+def reference_bone_lengths(
+    stature_m: float = DEFAULT_STATURE_M, body: str | None = "open"
+) -> np.ndarray:
     """(len(REF_BONES),) metric lengths of the reference bones for a body of ``stature_m``:
     the body model's rest-pose keypoint distances scaled to the stature, or the
     anthropometric fractions when ``body`` is None or cannot be loaded."""
@@ -104,7 +109,9 @@ def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
     return float(x[o][np.searchsorted(cw, 0.5 * cw[-1])])
 
 
-def solve_root_translation(n: np.ndarray, W: np.ndarray, w: np.ndarray, z_fixed: float | None = None) -> np.ndarray:
+def solve_root_translation(
+    n: np.ndarray, W: np.ndarray, w: np.ndarray, z_fixed: float | None = None
+) -> np.ndarray:
     """Closed-form T (3,) with ``n_k × (T + W_k) ≈ 0`` for normalised image points n (K, 2),
     root-relative metric points W (K, 3), weights w (K,). ``z_fixed``: T_z known (depth sensor)."""
     x, y = n[:, 0], n[:, 1]
@@ -128,7 +135,9 @@ def solve_root_translation(n: np.ndarray, W: np.ndarray, w: np.ndarray, z_fixed:
     return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
-def iqbal_root_depth(n: np.ndarray, dz_m: np.ndarray, bones_m: np.ndarray, w_bone: np.ndarray) -> float | None:
+def iqbal_root_depth(
+    n: np.ndarray, dz_m: np.ndarray, bones_m: np.ndarray, w_bone: np.ndarray
+) -> float | None:
     """Iqbal et al.'s closed-form root depth: for each reference bone (a, b) of known length L,
     with X_k = (n_k, 1) (Z + dz_k), solve |Z p + q|² = L² (p = n̄_a − n̄_b, q = n̄_a dz_a − n̄_b dz_b)
     and take the larger root; bones are combined by their confidence-weighted median."""
@@ -150,7 +159,9 @@ def iqbal_root_depth(n: np.ndarray, dz_m: np.ndarray, bones_m: np.ndarray, w_bon
     return _weighted_median(np.asarray(roots), np.asarray(ws))
 
 
-def root_depth_from_image(depth_m: np.ndarray, uv_px: np.ndarray, conf: np.ndarray, radius: int = 6) -> float | None:
+def root_depth_from_image(
+    depth_m: np.ndarray, uv_px: np.ndarray, conf: np.ndarray, radius: int = 6
+) -> float | None:
     """Median metric depth (> 0) in small windows around the pelvis and hips, plus
     :data:`SURFACE_TO_ROOT_M`; None if the sensor has nothing there."""
     h, w = depth_m.shape
@@ -161,7 +172,7 @@ def root_depth_from_image(depth_m: np.ndarray, uv_px: np.ndarray, conf: np.ndarr
         u, v = (int(round(c)) for c in uv_px[k])
         if not (0 <= u < w and 0 <= v < h):
             continue
-        win = depth_m[max(0, v - radius): v + radius + 1, max(0, u - radius): u + radius + 1]
+        win = depth_m[max(0, v - radius) : v + radius + 1, max(0, u - radius) : u + radius + 1]
         vals.append(win[np.isfinite(win) & (win > 0)])
     vals = np.concatenate(vals) if vals else np.zeros(0)
     if vals.size < 3:
@@ -202,7 +213,9 @@ def lift(
     n = camera.undistort_points(kp.uv_px)
     if root_depth_m is None and depth_m is not None:
         root_depth_m = root_depth_from_image(np.asarray(depth_m), kp.uv_px, conf)
-    if method == "auto":  # measured: relative depth lifts better than the world landmarks (module doc)
+    if (
+        method == "auto"
+    ):  # measured: relative depth lifts better than the world landmarks (module doc)
         method = "rel_depth" if (np.any(kp.rel_depth != 0) or kp.world_m is None) else "world"
     wb = _bone_weights(conf)
     b = np.asarray(REF_BONES)
@@ -240,6 +253,13 @@ def lift(
     X = np.where((conf > 0)[:, None], X, X[HIP])
     ms = (time.perf_counter() - t0) * 1e3
     return Keypoints3D(
-        timestamp_ns=kp.timestamp_ns, xyz_m=X, conf=conf, frame=f"camera:{kp.camera}", cameras=(kp.camera,),
-        uv_px=np.asarray(kp.uv_px)[None], uv_conf=conf[None], seq=kp.seq, timings_ms={**kp.timings_ms, "lift": ms},
+        timestamp_ns=kp.timestamp_ns,
+        xyz_m=X,
+        conf=conf,
+        frame=f"camera:{kp.camera}",
+        cameras=(kp.camera,),
+        uv_px=np.asarray(kp.uv_px)[None],
+        uv_conf=conf[None],
+        seq=kp.seq,
+        timings_ms={**kp.timings_ms, "lift": ms},
     )
