@@ -380,7 +380,7 @@ def test_live_views_slower_than_the_set_wait_still_join_their_set(grouper):
     pipe.start()
     assert wait_until(lambda: len(fitter.fits) > 20, 10)
     pipe.stop(3)
-    with_cam1 = sum(1 for f in fitter.fits if "cam1" in f[1])
+    with_cam1 = sum(1 for f in fitter.fits if "cam1" in f[1] and len(f[1]) >= 2)
     # cam1 drops frames (it is slow), but every view it does make is fused with its set
     # (the old grouping on arrival time fused almost none of them)
     assert with_cam1 >= 0.75 * calls["cam1"] - 2 and with_cam1 > 5, (with_cam1, calls)
