@@ -256,10 +256,51 @@ class PosePrior:
         act = np.nonzero((r_tw != 0.0) | (r_sw > 0.0))[0]
         if act.size == 0:
             return cost, g, self._H_rest
-        r, blk = self.residual_blocks(th[act], jac=True, rows=act)
+        # Jacobians of the active joints only, reusing the quantities above (see
+        # swing_twist_params for the derivation)
+        th, k, w, p, a1, a2 = th[act], k[act], w[act], p[act], a1[act], a2[act]
+        nn, m, f = nn[act], m[act], f[act]
+        ms, phi2_a, phi_a = ms[act], phi2[act], phi[act]
+        sgn = np.where(np.cos(0.5 * phi_a) < 0, -1.0, 1.0)
+        n2 = nn * nn
+        q2 = m * m + n2
+        mm = np.where(ms, 1.0, m)
+        sig = 2.0 * np.arctan2(m, nn)
+        g_m = np.where(
+            ms, -4.0 / (3.0 * n2 * n2), (2.0 * nn / q2 / (mm * nn) - sig / (mm * mm * nn)) / mm
+        )
+        f_n = np.where(ms, -4.0 / (n2 * nn), -2.0 * m / q2 / (mm * nn) - sig / (mm * n2))
+        u1 = w * a1 - p * a2
+        u2 = w * a2 + p * a1
+        fp, fw = f_n * p / nn, f_n * w / nn
+        # rows: d/d(p, a1, a2, w)
+        dtw = np.stack([2 * w / n2, 0 * w, 0 * w, -2 * p / n2], -1)
+        ds1 = np.stack(
+            [fp * u1 - f * a2, g_m * a1 * u1 + f * w, g_m * a2 * u1 - f * p, fw * u1 + f * a1], -1
+        )
+        ds2 = np.stack(
+            [fp * u2 + f * a1, g_m * a1 * u2 + f * p, g_m * a2 * u2 + f * w, fw * u2 + f * a2], -1
+        )
+        # dq/dtheta: v = k theta (k signed), w = |cos(phi/2)|
+        ps = np.where(phi_a < 1e-4, 1.0, phi_a)
+        kp_over = np.where(phi_a < 1e-4, -1.0 / 24.0 + phi2_a / 960.0,
+                           (0.5 * ps * np.cos(0.5 * ps) - np.sin(0.5 * ps)) / (ps * ps * ps)) * sgn  # fmt: skip
+        na = act.size
+        dv = k[:, None, None] * np.eye(3) + kp_over[:, None, None] * th[:, :, None] * th[:, None, :]
+        dq = np.empty((na, 4, 3))
+        dq[:, :3] = np.take_along_axis(dv, _perm(self.axis[act])[:, :, None], axis=1)
+        dq[:, 3] = -0.5 * k[:, None] * th
+        jt = np.einsum("ni,nij->nj", dtw, dq) * (r_tw[act] != 0.0)[:, None]
+        e = np.sqrt(z1[act] ** 2 + z2[act] ** 2)
+        es = np.where(r_sw[act] > 0, e, 1.0)
+        A1 = np.where(s1[act] >= 0, self._A1p[act], self._A1n[act])
+        A2 = np.where(s2[act] >= 0, self._A2p[act], self._A2n[act])
+        de = (z1[act] / (A1 * es))[:, None] * ds1 + (z2[act] / (A2 * es))[:, None] * ds2
+        js = np.einsum("ni,nij->nj", de, dq) * (r_sw[act] > 0)[:, None]
+        wl = self.w_limit
         H = self._H_rest.copy()
-        H[act] = np.einsum("nri,nrj->nij", blk[:, :2], blk[:, :2]) + self.w_rest * np.eye(3)
-        g[self.joints[act]] += np.einsum("nri,nr->ni", blk[:, :2], r[:, :2])
+        H[act] += wl * (jt[:, :, None] * jt[:, None, :] + js[:, :, None] * js[:, None, :])
+        g[self.joints[act]] += wl * (r_tw[act, None] * jt + r_sw[act, None] * js)
         return cost, g, H
 
     def residual_blocks(self, theta_sel, jac: bool = False, rows=None):

@@ -30,6 +30,15 @@ from mocapd.fitting.types import N_JOINTS
 
 __all__ = ["FitState", "View", "FrameData", "Refiner", "RefineInfo"]
 
+
+def _dposv(A, b):
+    """Cholesky solve of the (symmetric positive definite) damped normal equations."""
+    from scipy.linalg import lapack
+
+    _, x, info = lapack.dposv(A, b)
+    return x, info
+
+
 _NT = N_JOINTS * 3
 
 
@@ -82,7 +91,8 @@ class Refiner:
 
     def __init__(self, body, kin: Kinematics | None = None, prior: PosePrior | None = None,
                  w_2d: float = 1.0, w_3d: float = 500.0, w_pose: float = 5.0,
-                 w_shape: float = 4.78, w_temporal: float = 0.0, fit_shape: bool = True) -> None:  # fmt: skip
+                 w_shape: float = 4.78, w_temporal: float = 0.0, fit_shape: bool = True,
+                 frozen_joints=None) -> None:  # fmt: skip
         self.kin = kin or Kinematics(body)
         self.prior = prior or PosePrior()
         self.w_2d, self.w_3d, self.w_pose = float(w_2d), float(w_3d), float(w_pose)
@@ -99,6 +109,20 @@ class Refiner:
         self._prior_rows = (3 * pj[:, None, None] + np.arange(3)[None, :, None]).repeat(3, 2)
         self._prior_cols = self._prior_rows.transpose(0, 2, 1)
         self._shape_cache: tuple[bytes, object] | None = None
+        self._last_fk = None
+        self.last_fk = None  # FKState of the state the last solve returned
+        # joints no keypoint moves (their Jacobian columns are zero): kept where they start,
+        # and left out of the normal equations (smaller solve)
+        if frozen_joints is None:
+            J = self.kin.forward(np.full((N_JOINTS, 3), 0.1), jac=True).J_theta
+            colmax = np.abs(J).reshape(-1, N_JOINTS, 3).max(axis=(0, 2))
+            frozen_joints = np.nonzero(colmax < 1e-12)[0]
+        self.frozen_joints = np.asarray(frozen_joints, dtype=np.int64)
+        free = np.ones(self.n_params, dtype=bool)
+        for j in self.frozen_joints:
+            free[3 * j : 3 * j + 3] = False
+        self.free = np.nonzero(free)[0]
+        self._free_mask = free
 
     # ------------------------------------------------------------- packing
     def pack(self, s: FitState) -> np.ndarray:
@@ -136,6 +160,7 @@ class Refiner:
         s, t = x[self._i_s], x[self._sl_t]
         sh = self._shape(betas)
         st = self.kin.forward(th, sh, jac=jac, jac_beta=jac and self.fit_shape)
+        self._last_fk = st
         P = s * st.kp + t  # (26, 3) posed keypoints
         rs, Js = [], []
         sel = np.nonzero(fd.conf > 0)[0]
@@ -217,25 +242,29 @@ class Refiner:
         x = self.pack(init)
         bf = init.betas
         cost, H, g = self.evaluate(x, fd, bf)
+        fk = self._last_fk
         c0, acc = cost, 0
-        dI = np.arange(self.n_params)
+        fr = self.free
+        dI = np.arange(fr.size)
         for _ in range(iters):
-            A = H.copy()
-            A[dI, dI] += lam * np.diag(H) + 1e-9
-            try:
-                dx = np.linalg.solve(A, -g)
-            except np.linalg.LinAlgError:
+            A = H[np.ix_(fr, fr)]
+            A[dI, dI] += lam * A[dI, dI] + 1e-9
+            dx, info = _dposv(A, -g[fr])
+            if info != 0:
                 lam *= 10.0
                 continue
-            xn = x + dx
+            xn = x.copy()
+            xn[fr] += dx
             xn[self._i_s] = max(xn[self._i_s], 1e-3)
             cn, Hn, gn = self.evaluate(xn, fd, bf)
             if cn < cost:
                 x, cost, H, g = xn, cn, Hn, gn
+                fk = self._last_fk
                 lam = max(lam / 3.0, 1e-7)
                 acc += 1
             else:
                 lam = min(lam * 8.0, 1e8)
+        self.last_fk = fk  # kinematics (model-space keypoints, joints) of the returned state
         return self.unpack(x, bf), RefineInfo(iters, c0, cost, acc)
 
     def solve_adam(self, init: FitState, fd: FrameData, iters: int = 100, lr: float = 0.02,
@@ -260,7 +289,8 @@ class Refiner:
             v = betas2 * v + (1 - betas2) * g * g
             mh = m / (1 - betas1**i)
             vh = v / (1 - betas2**i)
-            x = x - lrv * mh / (np.sqrt(vh) + 1e-8)
+            x = x - self._free_mask * lrv * mh / (np.sqrt(vh) + 1e-8)
             x[self._i_s] = max(x[self._i_s], 1e-3)
         cost = self.evaluate(x, fd, bf, jac=False)[0]
+        self.last_fk = self._last_fk
         return self.unpack(x, bf), RefineInfo(iters, c0 if c0 is not None else cost, cost, iters)

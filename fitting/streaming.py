@@ -34,6 +34,9 @@ log = logging.getLogger(__name__)
 
 MIN_KEYPOINTS = 6
 REINIT_RMS_M = 0.06
+# With a free shape, the betas are refined per frame for this many tracked frames; then the
+# median of those is kept fixed (a person's shape does not change; the fit gets cheaper).
+SHAPE_FRAMES = 30
 
 
 def views_for(kp: Keypoints3D, cameras: dict | None) -> list[View]:
@@ -77,9 +80,10 @@ class StreamingFitter:
         self.body = load_body_model(body) if isinstance(body, str) else body
         self.kama = Kama(self.body)
         c = self.cfg
-        self.refiner = Refiner(self.body, kin=self.kama.kin, w_2d=c.w_2d, w_3d=c.w_3d,
-                               w_pose=c.w_pose, w_shape=c.w_shape, w_temporal=c.w_temporal,
-                               fit_shape=c.fit_shape)  # fmt: skip
+        kw = dict(kin=self.kama.kin, w_2d=c.w_2d, w_3d=c.w_3d, w_pose=c.w_pose,
+                  w_shape=c.w_shape, w_temporal=c.w_temporal)  # fmt: skip
+        self.refiner = Refiner(self.body, fit_shape=c.fit_shape, **kw)
+        self._refiner_fixed = Refiner(self.body, fit_shape=False, **kw) if c.fit_shape else None
         self._betas0 = np.zeros(self.refiner.nb)
         if betas is not None:  # a known shape: the start (fit_shape) or fixed (not fit_shape)
             b = np.asarray(betas, dtype=np.float64).ravel()[: self.refiner.nb]
@@ -87,21 +91,30 @@ class StreamingFitter:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the previous solution (the next frame starts from KAMA)."""
+        """Forget the previous solution and the shape estimate (the next frame starts from KAMA)."""
         self._prev: FitState | None = None
         self._lost = False
         self._betas = self._betas0.copy()
+        self._shapes: list[np.ndarray] = []
+        self._shape_fixed = not self.cfg.fit_shape
 
-    def _solve(self, init: FitState, fd: FrameData) -> FitState:
+    def _solve(self, init: FitState, fd: FrameData):
+        """-> (FitState, its FKState or None)."""
         c = self.cfg
         if c.iters <= 0:
-            return init
+            return init, None
+        ref = self._refiner_fixed if (self._shape_fixed and self._refiner_fixed) else self.refiner
         if c.solver == "lm":
-            return self.refiner.solve_lm(init, fd, iters=c.iters)[0]
-        return self.refiner.solve_adam(init, fd, iters=c.iters, lr=c.lr)[0]
+            st = ref.solve_lm(init, fd, iters=c.iters)[0]
+        else:
+            st = ref.solve_adam(init, fd, iters=c.iters, lr=c.lr)[0]
+        return st, ref.last_fk
 
-    def _pose(self, kp: Keypoints3D, st: FitState, tracking: str, timings: dict) -> BodyPose:
-        fk = self.kama.kin.forward(st.theta, self.kama.kin.shape(st.betas))
+    def _pose(
+        self, kp: Keypoints3D, st: FitState, tracking: str, timings: dict, fk=None
+    ) -> BodyPose:
+        if fk is None:
+            fk = self.kama.kin.forward(st.theta, self.kama.kin.shape(st.betas))
         betas = np.zeros(N_BETAS)
         nb = min(N_BETAS, st.betas.size)
         betas[:nb] = st.betas[:nb]
@@ -141,20 +154,30 @@ class StreamingFitter:
             init = self._kama(X, conf, timings)
             fd = FrameData(X, conf, views)
         t1 = time.perf_counter()
-        st = self._solve(init, fd)
-        if warm and self._rms(st, X, conf) > REINIT_RMS_M:
-            st = self._solve(self._kama(X, conf, timings), FrameData(X, conf, views))
+        st, fk = self._solve(init, fd)
+        if warm and self._rms(st, fk, X, conf) > REINIT_RMS_M:
+            st, fk = self._solve(self._kama(X, conf, timings), FrameData(X, conf, views))
         timings["refine"] = (time.perf_counter() - t1) * 1e3
-        if not (
-            np.isfinite(st.theta).all() and np.isfinite(st.trans).all() and np.isfinite(st.scale)
-        ):
+        finite = np.isfinite(st.theta).all() and np.isfinite(st.trans).all()
+        if not (finite and np.isfinite(st.scale)):
             log.warning("refinement diverged (non-finite); using KAMA's solution")
-            st = self._kama(X, conf, timings)
+            st, fk = self._kama(X, conf, timings), None
         self._prev = st
         self._lost = False
-        self._betas = st.betas
+        self._update_shape(st)
         timings["fit"] = (time.perf_counter() - t0) * 1e3
-        return self._pose(kp, st, tracking, timings)
+        return self._pose(kp, st, tracking, timings, fk)
+
+    def _update_shape(self, st: FitState) -> None:
+        if self._shape_fixed:
+            return
+        self._shapes.append(st.betas.copy())
+        self._betas = st.betas
+        if len(self._shapes) >= SHAPE_FRAMES:
+            self._betas = np.median(np.array(self._shapes), axis=0)
+            self._shape_fixed = True
+            p = self._prev
+            self._prev = FitState(p.theta, self._betas.copy(), p.scale, p.trans)
 
     def _kama(self, X, conf, timings) -> FitState:
         t = time.perf_counter()
@@ -162,7 +185,9 @@ class StreamingFitter:
         timings["kama"] = timings.get("kama", 0.0) + (time.perf_counter() - t) * 1e3
         return FitState(r.pose_aa, self._betas.copy(), r.scale, r.trans)
 
-    def _rms(self, st: FitState, X, conf) -> float:
-        kp = self.kama.kin.forward(st.theta, self.kama.kin.shape(st.betas)).kp * st.scale + st.trans
+    def _rms(self, st: FitState, fk, X, conf) -> float:
+        if fk is None:
+            fk = self.kama.kin.forward(st.theta, self.kama.kin.shape(st.betas))
+        kp = fk.kp * st.scale + st.trans
         w = conf / conf.sum()
         return float(np.sqrt(w @ ((kp - X) ** 2).sum(-1)))

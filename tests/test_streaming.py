@@ -116,3 +116,22 @@ def test_l2d_with_cameras_in_world_frame(toy):
     e3 = np.abs(StreamingFitter(toy, cfg3d).fit(kp, cams).keypoints_m - xyz).mean()
     e2 = np.abs(StreamingFitter(toy, cfg2d).fit(kp, cams).keypoints_m - xyz).mean()
     assert e2 < 0.5 * e3
+
+
+def test_shape_is_estimated_then_fixed(toy, monkeypatch):
+    import mocapd.fitting.streaming as sm
+
+    monkeypatch.setattr(sm, "SHAPE_FRAMES", 4)
+    th, trans = _motion(8, seed=4)
+    betas = np.zeros(10)
+    betas[1] = 1.5  # girth
+    f = StreamingFitter(toy, FittingConfig(iters=5, solver="lm", w_shape=0.1))
+    shapes = []
+    for t in range(8):
+        xyz = toy.keypoints(th[t], betas, trans[t])[0]
+        shapes.append(f.fit(Keypoints3D(timestamp_ns=t, xyz_m=xyz, conf=np.ones(26))).betas)
+    assert not np.allclose(shapes[0], shapes[2])  # still free
+    for s in shapes[4:]:
+        np.testing.assert_array_equal(s, shapes[4])  # fixed at the median after 4 frames
+    f.reset()
+    assert f.fit(Keypoints3D(timestamp_ns=9, xyz_m=xyz, conf=np.ones(26))).tracking == "tracking"
