@@ -23,7 +23,9 @@ STEPS = ("crop", "inference", "decode", "map_back", "mask", "lift", "detect")
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--views", nargs="*", default=["cam01"])
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--frames", type=int, default=0, help="frames per view (0 = all)")
@@ -88,24 +90,36 @@ def main(argv=None) -> int:
         d.detect(img)
         dt.append((time.perf_counter() - t) * 1e3)
 
-    print(f"perception on {', '.join(args.views)}: {n} frames of 1080x1920, person in {found}; "
-          f"ONNX Runtime {args.threads} intra-op threads, {os.cpu_count()} CPUs on the machine")
+    print(
+        f"perception on {', '.join(args.views)}: {n} frames of 1080x1920, person in {found}; "
+        f"ONNX Runtime {args.threads} intra-op threads, {os.cpu_count()} CPUs on the machine"
+    )
     print()
     print("| step | mean ms | p50 ms | p95 ms |")
     print("| --- | ---: | ---: | ---: |")
     for s in STEPS:
         a = np.asarray(rows[s])
         if a.size:
-            print(f"| {s} | {a.mean():.2f} | {np.percentile(a, 50):.2f} | {np.percentile(a, 95):.2f} |")
+            print(
+                f"| {s} | {a.mean():.2f} | {np.percentile(a, 50):.2f} | {np.percentile(a, 95):.2f} |"
+            )
     a = np.asarray(dt)
-    print(f"| detect (one run) | {a.mean():.2f} | {np.percentile(a, 50):.2f} | {np.percentile(a, 95):.2f} |")
+    print(
+        f"| detect (one run) | {a.mean():.2f} | {np.percentile(a, 50):.2f} | {np.percentile(a, 95):.2f} |"
+    )
     a = np.asarray(totals)
-    print(f"| **frame total** | {a.mean():.2f} | {np.percentile(a, 50):.2f} | {np.percentile(a, 95):.2f} |")
+    print(
+        f"| **frame total** | {a.mean():.2f} | {np.percentile(a, 50):.2f} | {np.percentile(a, 95):.2f} |"
+    )
     c = np.asarray(cpu)
-    print(f"| frame CPU time (all threads) | {c.mean():.2f} | {np.percentile(c, 50):.2f} | {np.percentile(c, 95):.2f} |")
+    print(
+        f"| frame CPU time (all threads) | {c.mean():.2f} | {np.percentile(c, 50):.2f} | {np.percentile(c, 95):.2f} |"
+    )
     print()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"throughput: {1000.0 / a.mean():.1f} frames/s per view on one stream (load average {load:.1f})")
+    print(
+        f"throughput: {1000.0 / a.mean():.1f} frames/s per view on one stream (load average {load:.1f})"
+    )
     return 0
 
 

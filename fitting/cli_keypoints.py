@@ -28,16 +28,31 @@ IMAGE_EXT = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff"}
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="video file or folder of images")
     p.add_argument("--out", required=True, help="output .npz")
-    p.add_argument("--camera-calib", help="calibration file (anipose/Pose2Sim TOML or Qualisys .qca.txt)")
-    p.add_argument("--camera", help="camera name in the calibration (default: matches the input's name, else the first)")
-    p.add_argument("--hfov", type=float, default=70.0, help="horizontal FOV (deg) when no calibration is given")
+    p.add_argument(
+        "--camera-calib", help="calibration file (anipose/Pose2Sim TOML or Qualisys .qca.txt)"
+    )
+    p.add_argument(
+        "--camera",
+        help="camera name in the calibration (default: matches the input's name, else the first)",
+    )
+    p.add_argument(
+        "--hfov", type=float, default=70.0, help="horizontal FOV (deg) when no calibration is given"
+    )
     p.add_argument("--overlay", help="write a video with the skeleton drawn on each frame")
-    p.add_argument("--model", default="blazepose_full", help="shipped model name or .onnx/.toml path")
-    p.add_argument("--stature", type=float, default=1.70, help="assumed body height (m) for the metric scale")
+    p.add_argument(
+        "--model", default="blazepose_full", help="shipped model name or .onnx/.toml path"
+    )
+    p.add_argument(
+        "--stature", type=float, default=1.70, help="assumed body height (m) for the metric scale"
+    )
     p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads")
     p.add_argument("--detector", choices=["blazepose", "hog", "none"], default="blazepose")
-    p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0 = all)")
-    p.add_argument("--fps", type=float, default=30.0, help="image folders: frame rate for timestamps")
+    p.add_argument(
+        "--max-frames", type=int, default=0, help="stop after this many frames (0 = all)"
+    )
+    p.add_argument(
+        "--fps", type=float, default=30.0, help="image folders: frame rate for timestamps"
+    )
 
 
 def _frames(path: Path, fps: float):
@@ -82,7 +97,9 @@ def video_fps(path: Path, default: float) -> float:
     return float(f)
 
 
-def draw_skeleton(img: np.ndarray, uv: np.ndarray, conf: np.ndarray, thickness: int | None = None) -> np.ndarray:
+def draw_skeleton(
+    img: np.ndarray, uv: np.ndarray, conf: np.ndarray, thickness: int | None = None
+) -> np.ndarray:
     """Draw the Halpe-26 skeleton (confident keypoints only) on a copy of ``img``."""
     import cv2
 
@@ -92,10 +109,19 @@ def draw_skeleton(img: np.ndarray, uv: np.ndarray, conf: np.ndarray, thickness: 
         if conf[a] > 0 and conf[b] > 0:
             left = "l_" in HALPE_26[b]
             col = (255, 128, 0) if left else ((0, 128, 255) if "r_" in HALPE_26[b] else (0, 220, 0))
-            cv2.line(out, tuple(int(round(x)) for x in uv[a]), tuple(int(round(x)) for x in uv[b]), col, t, cv2.LINE_AA)
+            cv2.line(
+                out,
+                tuple(int(round(x)) for x in uv[a]),
+                tuple(int(round(x)) for x in uv[b]),
+                col,
+                t,
+                cv2.LINE_AA,
+            )
     for k in range(N_KP):
         if conf[k] > 0:
-            cv2.circle(out, tuple(int(round(x)) for x in uv[k]), t + 1, (255, 255, 255), -1, cv2.LINE_AA)
+            cv2.circle(
+                out, tuple(int(round(x)) for x in uv[k]), t + 1, (255, 255, 255), -1, cv2.LINE_AA
+            )
     return out
 
 
@@ -111,7 +137,11 @@ def _camera_model(args, name: str, size_wh):
         from mocapd.daemon.errors import ConfigError
 
         raise ConfigError(f"{args.camera_calib}: no cameras in the calibration")
-    key = args.camera or next((k for k in cams if k == name or k in name or name in k), None) or next(iter(cams))
+    key = (
+        args.camera
+        or next((k for k in cams if k == name or k in name or name in k), None)
+        or next(iter(cams))
+    )
     if key not in cams:
         from mocapd.daemon.errors import ConfigError
 
@@ -131,12 +161,19 @@ def main(args) -> int:
     if not src.exists():
         log.error("input %s does not exist", src)
         return 2
-    cfg = ModelConfig(path=args.model, intra_op_threads=args.threads, detector=args.detector, stature_m=args.stature)
+    cfg = ModelConfig(
+        path=args.model,
+        intra_op_threads=args.threads,
+        detector=args.detector,
+        stature_m=args.stature,
+    )
     det = PersonKeypointDetector(cfg, with_mask=False)
     name = src.stem
     cam = None
     writer = None
-    rows = {k: [] for k in ("kp2d", "conf", "kp3d", "timestamps_ns", "found", "presence", "rel_depth")}
+    rows = {
+        k: [] for k in ("kp2d", "conf", "kp3d", "timestamps_ns", "found", "presence", "rel_depth")
+    }
     fps = video_fps(src, args.fps)
     for i, ts, img in _frames(src, args.fps):
         if args.max_frames and i >= args.max_frames:
@@ -164,11 +201,15 @@ def main(args) -> int:
         if args.overlay:
             if writer is None:
                 Path(args.overlay).parent.mkdir(parents=True, exist_ok=True)
-                writer = cv2.VideoWriter(str(args.overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+                writer = cv2.VideoWriter(
+                    str(args.overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
+                )
                 if not writer.isOpened():
                     log.error("cannot write overlay video %s", args.overlay)
                     return 2
-            writer.write(draw_skeleton(img, rows["kp2d"][-1], rows["conf"][-1]) if rows["found"][-1] else img)
+            writer.write(
+                draw_skeleton(img, rows["kp2d"][-1], rows["conf"][-1]) if rows["found"][-1] else img
+            )
     if writer is not None:
         writer.release()
     T = len(rows["timestamps_ns"])
@@ -179,12 +220,20 @@ def main(args) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(
         out,
-        kp2d=np.asarray(rows["kp2d"], np.float64), conf=np.asarray(rows["conf"], np.float64),
-        kp3d=np.asarray(rows["kp3d"], np.float64), timestamps_ns=np.asarray(rows["timestamps_ns"], np.int64),
-        found=np.asarray(rows["found"], bool), presence=np.asarray(rows["presence"], np.float64),
-        rel_depth=np.asarray(rows["rel_depth"], np.float64), camera=np.asarray(cam.name), K=cam.K,
-        size_wh=np.asarray(cam.size_wh), keypoint_names=np.asarray(HALPE_26),
+        kp2d=np.asarray(rows["kp2d"], np.float64),
+        conf=np.asarray(rows["conf"], np.float64),
+        kp3d=np.asarray(rows["kp3d"], np.float64),
+        timestamps_ns=np.asarray(rows["timestamps_ns"], np.int64),
+        found=np.asarray(rows["found"], bool),
+        presence=np.asarray(rows["presence"], np.float64),
+        rel_depth=np.asarray(rows["rel_depth"], np.float64),
+        camera=np.asarray(cam.name),
+        K=cam.K,
+        size_wh=np.asarray(cam.size_wh),
+        keypoint_names=np.asarray(HALPE_26),
     )
     found = int(np.sum(rows["found"]))
-    print(f"{src}: {T} frames, person in {found} ({100.0 * found / T:.1f} %), detector runs {det.detections}; wrote {out}")
+    print(
+        f"{src}: {T} frames, person in {found} ({100.0 * found / T:.1f} %), detector runs {det.detections}; wrote {out}"
+    )
     return 0

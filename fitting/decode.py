@@ -76,7 +76,9 @@ def integral_2p5d(
     return np.stack([u, v], axis=1), z, c
 
 
-def heatmap_to_input(uv_hm: np.ndarray, hm_wh: tuple[int, int], in_wh: tuple[int, int]) -> np.ndarray:
+def heatmap_to_input(
+    uv_hm: np.ndarray, hm_wh: tuple[int, int], in_wh: tuple[int, int]
+) -> np.ndarray:
     """Heatmap pixel coordinates → input-crop pixel coordinates (pixel-centre convention)."""
     sx = in_wh[0] / hm_wh[0]
     sy = in_wh[1] / hm_wh[1]
@@ -96,7 +98,11 @@ def decode_heatmaps_2p5d(outputs: dict, spec: ModelSpec, o: OutputSpec) -> dict:
 
 
 def refine_from_heatmaps(
-    uv: np.ndarray, heatmaps: np.ndarray, in_wh: tuple[int, int], kernel: int = 7, min_conf: float = 0.5
+    uv: np.ndarray,
+    heatmaps: np.ndarray,
+    in_wh: tuple[int, int],
+    kernel: int = 7,
+    min_conf: float = 0.5,
 ) -> np.ndarray:
     """Refine regressed points (K', 2) (input pixels, pixel centres) with (K, h, w) heatmap logits:
     each point moves to the sigmoid-weighted mean position of a ``kernel``² window of its
@@ -143,13 +149,18 @@ def decode_regressed(outputs: dict, spec: ModelSpec, o: OutputSpec) -> dict:
     for f in conf_fields:
         conf = np.minimum(conf, col[f])
     uv = np.stack([col["x"], col["y"]], axis=1)
-    if o.get("origin", "centre") == "corner":  # continuous coords (0 = the crop's edge) → pixel centres
+    if (
+        o.get("origin", "centre") == "corner"
+    ):  # continuous coords (0 = the crop's edge) → pixel centres
         uv = uv - 0.5
     hmo = spec.output("heatmaps")
     if hmo is not None and int(hmo.get("refine_kernel", 0)) > 0:
         uv = refine_from_heatmaps(
-            uv, to_khw(outputs[hmo.name], hmo.get("layout", "NHWC")), (spec.width, spec.height),
-            int(hmo.get("refine_kernel")), float(hmo.get("refine_min_conf", 0.5)),
+            uv,
+            to_khw(outputs[hmo.name], hmo.get("layout", "NHWC")),
+            (spec.width, spec.height),
+            int(hmo.get("refine_kernel")),
+            float(hmo.get("refine_min_conf", 0.5)),
         )
     out = {
         "uv": uv[:n],
@@ -167,7 +178,11 @@ def decode(outputs: dict, spec: ModelSpec) -> dict:
     ``mask`` ((h, w) probabilities in the crop), ``world`` ((K, 3) metres)."""
     kind = spec.main_kind
     o = spec.output(kind)
-    res = decode_heatmaps_2p5d(outputs, spec, o) if kind == "heatmaps_2p5d" else decode_regressed(outputs, spec, o)
+    res = (
+        decode_heatmaps_2p5d(outputs, spec, o)
+        if kind == "heatmaps_2p5d"
+        else decode_regressed(outputs, spec, o)
+    )
     p = spec.output("presence")
     if p is not None:
         val = float(np.asarray(outputs[p.name]).reshape(-1)[0])
@@ -178,7 +193,11 @@ def decode(outputs: dict, spec: ModelSpec) -> dict:
         m = m.reshape(m.shape[-3:] if m.ndim == 4 else m.shape)
         if m.ndim == 3:
             m = m[..., 0] if mk.get("layout", "NHWC") == "NHWC" else m[0]
-        res["mask"] = (1.0 / (1.0 + np.exp(-np.clip(m, -30, 30)))).astype(np.float32) if mk.get("activation") == "sigmoid" else m
+        res["mask"] = (
+            (1.0 / (1.0 + np.exp(-np.clip(m, -30, 30)))).astype(np.float32)
+            if mk.get("activation") == "sigmoid"
+            else m
+        )
     wo = spec.output("world")
     if wo is not None:
         w = np.asarray(outputs[wo.name], np.float64).reshape(-1, 3)

@@ -37,7 +37,9 @@ def ssd_anchors(
             n_same += 1
             i += 1
         fm = int(np.ceil(size / s))
-        ys, xs = np.meshgrid((np.arange(fm) + offset) / fm, (np.arange(fm) + offset) / fm, indexing="ij")
+        ys, xs = np.meshgrid(
+            (np.arange(fm) + offset) / fm, (np.arange(fm) + offset) / fm, indexing="ij"
+        )
         c = np.stack([xs.ravel(), ys.ravel()], axis=1)
         out.append(np.repeat(c, per_layer * n_same, axis=0))
     return np.concatenate(out, axis=0)
@@ -69,7 +71,9 @@ class BlazePoseDetector:
         so.inter_op_num_threads = 1
         so.log_severity_level = 3
         avail = set(ort.get_available_providers())
-        prov = [p for p in (providers or ["CPUExecutionProvider"]) if p in avail] or ["CPUExecutionProvider"]
+        prov = [p for p in (providers or ["CPUExecutionProvider"]) if p in avail] or [
+            "CPUExecutionProvider"
+        ]
         self.sess = ort.InferenceSession(str(onnx_path), sess_options=so, providers=prov)
         self.size = int(cfg.get("size", 224))
         self.input = cfg.get("input", "input_1")
@@ -81,7 +85,9 @@ class BlazePoseDetector:
                 raise ModelError(f"{onnx_path}: no input {n!r}")
         for n in (self.reg_name, self.score_name):
             if n not in names:
-                raise ModelError(f"{onnx_path}: spec names output {n!r}, the model's outputs are {names}")
+                raise ModelError(
+                    f"{onnx_path}: spec names output {n!r}, the model's outputs are {names}"
+                )
         self.min_score = float(cfg.get("min_score", 0.5))
         self.enlarge = float(cfg.get("enlarge", 1.25))
         self.anchors = ssd_anchors(self.size)
@@ -96,8 +102,14 @@ class BlazePoseDetector:
         nw, nh = round(w * scale), round(h * scale)
         px, py = (S - nw) / 2, (S - nh) / 2
         M = np.array([[scale, 0, px - 0.5 + 0.5 * scale], [0, scale, py - 0.5 + 0.5 * scale]])
-        inp = cv2.warpAffine(image_bgr, M, (S, S), flags=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR,
-                             borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        inp = cv2.warpAffine(
+            image_bgr,
+            M,
+            (S, S),
+            flags=cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
         x = inp[..., ::-1].astype(np.float32) * (2.0 / 255.0) - 1.0
         reg, sc = self.sess.run([self.reg_name, self.score_name], {self.input: x[None]})
         reg = reg[0].astype(np.float64)
@@ -112,6 +124,7 @@ class BlazePoseDetector:
         bw, bh = r[:, 2], r[:, 3]
         boxes = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1)
         kps = r[:, 4:12].reshape(-1, 4, 2) + a[:, None, :]
+
         # normalised letterbox -> image pixels (pixel centres at integers)
         def to_img(p):
             return (p * S - np.array([px, py])) / scale - 0.5
@@ -130,7 +143,9 @@ class BlazePoseDetector:
             wts = scores[grp][:, None]
             box = (boxes[grp] * wts).sum(0) / wts.sum()
             kp = (kps[grp] * wts[:, :, None]).sum(0) / wts.sum()
-            dets.append(Detection(float(scores[i]), box, roi_from_points(kp[0], kp[1], self.enlarge)))
+            dets.append(
+                Detection(float(scores[i]), box, roi_from_points(kp[0], kp[1], self.enlarge))
+            )
             remaining = remaining[ious <= 0.3]
         return dets
 
@@ -147,14 +162,26 @@ class HogDetector:
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
         h, w = image_bgr.shape[:2]
         k = min(1.0, self.max_side / max(h, w))
-        img = cv2.resize(image_bgr, (round(w * k), round(h * k)), interpolation=cv2.INTER_AREA) if k < 1 else image_bgr
-        rects, weights = self.hog.detectMultiScale(img, winStride=(8, 8), padding=(16, 16), scale=1.05)
+        img = (
+            cv2.resize(image_bgr, (round(w * k), round(h * k)), interpolation=cv2.INTER_AREA)
+            if k < 1
+            else image_bgr
+        )
+        rects, weights = self.hog.detectMultiScale(
+            img, winStride=(8, 8), padding=(16, 16), scale=1.05
+        )
         dets = []
         for (x, y, rw, rh), sc in zip(rects, np.ravel(weights), strict=False):
             box = np.array([x, y, x + rw, y + rh], np.float64) / k
             # HOG windows are 64x128 with the person in the middle ~ 3/4 of the height
             c = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
             side = (box[3] - box[1]) * 0.8 * self.enlarge
-            dets.append(Detection(float(1 / (1 + np.exp(-sc))), box, Roi(float(c[0]), float(c[1]), float(side), 0.0)))
+            dets.append(
+                Detection(
+                    float(1 / (1 + np.exp(-sc))),
+                    box,
+                    Roi(float(c[0]), float(c[1]), float(side), 0.0),
+                )
+            )
         dets.sort(key=lambda d: -d.score)
         return dets

@@ -120,7 +120,9 @@ def resolve_model_path(path_or_name: str | Path) -> Path:
     for c in cands:
         if c.is_file():
             return c
-    raise ModelError(f"model {str(path_or_name)!r}: no spec found (looked for {', '.join(map(str, cands))})")
+    raise ModelError(
+        f"model {str(path_or_name)!r}: no spec found (looked for {', '.join(map(str, cands))})"
+    )
 
 
 def _need(d: dict, key: str, where: str):
@@ -156,10 +158,14 @@ def load_spec(path_or_name: str | Path) -> ModelSpec:
         name = _need(o, "name", f"{path} outputs[{i}]")
         kind = _need(o, "kind", f"{path} outputs[{i}]")
         if kind not in OUTPUT_KINDS:
-            raise ModelError(f"{path} outputs[{i}] ({name}): kind must be one of {OUTPUT_KINDS}, got {kind!r}")
+            raise ModelError(
+                f"{path} outputs[{i}] ({name}): kind must be one of {OUTPUT_KINDS}, got {kind!r}"
+            )
         if kind == "heatmaps_2p5d":
             _need(o, "depth", f"{path} outputs[{i}] ({name})")
-        outs.append(OutputSpec(name, kind, {k: v for k, v in o.items() if k not in ("name", "kind")}))
+        outs.append(
+            OutputSpec(name, kind, {k: v for k, v in o.items() if k not in ("name", "kind")})
+        )
     hm = d.get("halpe", {})
     unknown = set(hm) - set(HALPE_26)
     if unknown:
@@ -179,14 +185,31 @@ def load_spec(path_or_name: str | Path) -> ModelSpec:
         halpe_map.append(tuple(kidx[n] for n in names))
     onnx_path = path.parent / m.get("file", path.with_suffix(".onnx").name)
     return ModelSpec(
-        path=path, onnx_path=onnx_path, name=str(m.get("name", path.stem)), family=str(m.get("family", "generic")),
-        input_name=str(_need(inp, "name", w)), width=int(_need(inp, "width", w)), height=int(_need(inp, "height", w)),
-        layout=layout, colour=colour, mean=mean, std=std, keypoints=kps, outputs=tuple(outs),
-        halpe_map=tuple(halpe_map), extra={k: v for k, v in d.items() if k not in ("model", "input", "keypoints", "outputs", "halpe")},
+        path=path,
+        onnx_path=onnx_path,
+        name=str(m.get("name", path.stem)),
+        family=str(m.get("family", "generic")),
+        input_name=str(_need(inp, "name", w)),
+        width=int(_need(inp, "width", w)),
+        height=int(_need(inp, "height", w)),
+        layout=layout,
+        colour=colour,
+        mean=mean,
+        std=std,
+        keypoints=kps,
+        outputs=tuple(outs),
+        halpe_map=tuple(halpe_map),
+        extra={
+            k: v
+            for k, v in d.items()
+            if k not in ("model", "input", "keypoints", "outputs", "halpe")
+        },
     )
 
 
-def to_halpe(values: np.ndarray, conf: np.ndarray, spec: ModelSpec) -> tuple[np.ndarray, np.ndarray]:
+def to_halpe(
+    values: np.ndarray, conf: np.ndarray, spec: ModelSpec
+) -> tuple[np.ndarray, np.ndarray]:
     """Map per-model-keypoint ``values (K, D)`` and ``conf (K,)`` to Halpe-26 ``(26, D)``, ``(26,)``.
 
     A midpoint takes the lower of the two confidences; an unmapped keypoint has conf 0 and value 0.
@@ -243,7 +266,9 @@ class OnnxModel:
 
         self.spec = spec if isinstance(spec, ModelSpec) else load_spec(spec)
         if not self.spec.onnx_path.is_file():
-            raise ModelError(f"model file {self.spec.onnx_path} (named by {self.spec.path}) does not exist")
+            raise ModelError(
+                f"model file {self.spec.onnx_path} (named by {self.spec.path}) does not exist"
+            )
         have = set(ort.get_available_providers())
         want = list(providers or ["CPUExecutionProvider"])
         use = [p for p in want if p in have]
@@ -259,7 +284,9 @@ class OnnxModel:
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
         try:
-            self.session = ort.InferenceSession(str(self.spec.onnx_path), sess_options=so, providers=use)
+            self.session = ort.InferenceSession(
+                str(self.spec.onnx_path), sess_options=so, providers=use
+            )
         except Exception as e:  # onnxruntime raises its own exception types
             raise ModelError(f"cannot load {self.spec.onnx_path}: {e}") from e
         self.providers = self.session.get_providers()
@@ -306,7 +333,9 @@ class OnnxModel:
         """(H, W, 3) uint8 BGR crop of the spec's size → the input tensor."""
         s = self.spec
         if crop_bgr.shape[:2] != (s.height, s.width):
-            raise ModelError(f"crop is {crop_bgr.shape[1]}x{crop_bgr.shape[0]}, model wants {s.width}x{s.height}")
+            raise ModelError(
+                f"crop is {crop_bgr.shape[1]}x{crop_bgr.shape[0]}, model wants {s.width}x{s.height}"
+            )
         img = crop_bgr[..., ::-1] if s.colour == "RGB" else crop_bgr
         x = (img.astype(np.float32) * (1.0 / 255.0) - s.mean) / s.std
         x = x[None]

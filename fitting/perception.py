@@ -49,7 +49,9 @@ class PersonKeypointDetector:
     person mask back to full image size into ``Keypoints2p5D.mask``.
     """
 
-    def __init__(self, cfg, with_mask: bool = True, min_roi_frac: float = 0.08, body_floor: float = 0.7):
+    def __init__(
+        self, cfg, with_mask: bool = True, min_roi_frac: float = 0.08, body_floor: float = 0.7
+    ):
         self.cfg = cfg
         self.spec = load_spec(cfg.path)
         self.model = OnnxModel(
@@ -72,7 +74,9 @@ class PersonKeypointDetector:
                     self.spec.path.parent / f, det_cfg, max(1, cfg.intra_op_threads), cfg.providers
                 )
             else:
-                log.warning("model %s ships no BlazePose detector; using OpenCV HOG", self.spec.name)
+                log.warning(
+                    "model %s ships no BlazePose detector; using OpenCV HOG", self.spec.name
+                )
                 self.detector = HogDetector()
         elif cfg.detector == "hog":
             self.detector = HogDetector()
@@ -95,7 +99,9 @@ class PersonKeypointDetector:
             # start: the most confident, larger person (a bystander in the back is smaller)
             return max(dets, key=lambda d: d.score * d.roi.size)
         ref = self.last_size or max(img_wh)
-        return min(dets, key=lambda d: np.hypot(*(d.roi.center - self.last_center)) / ref - 0.5 * d.score)
+        return min(
+            dets, key=lambda d: np.hypot(*(d.roi.center - self.last_center)) / ref - 0.5 * d.score
+        )
 
     def _infer(self, image: np.ndarray, roi: Roi) -> tuple[dict, dict]:
         S = self.spec.width
@@ -107,9 +113,15 @@ class PersonKeypointDetector:
         t2 = time.perf_counter()
         res = decode(out, self.spec)
         t3 = time.perf_counter()
-        return res, {"crop": (t1 - t0) * 1e3, "inference": (t2 - t1) * 1e3, "decode": (t3 - t2) * 1e3}
+        return res, {
+            "crop": (t1 - t0) * 1e3,
+            "inference": (t2 - t1) * 1e3,
+            "decode": (t3 - t2) * 1e3,
+        }
 
-    def _next_roi(self, uv_all_img: np.ndarray | None, uv26: np.ndarray, conf26: np.ndarray, img_wh) -> Roi | None:
+    def _next_roi(
+        self, uv_all_img: np.ndarray | None, uv26: np.ndarray, conf26: np.ndarray, img_wh
+    ) -> Roi | None:
         """Region for the next frame from this frame's keypoints (body geometry + size floor)."""
         cands = []
         if uv_all_img is not None and "center" in self.roi_cfg:
@@ -203,12 +215,22 @@ class PersonKeypointDetector:
             tm0 = time.perf_counter()
             m = res["mask"]
             A = roi.crop_to_image(m.shape[0]) if m.shape[0] != S else roi.crop_to_image(S)
-            mask = cv2.warpAffine(m, A, wh, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            mask = cv2.warpAffine(
+                m, A, wh, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+            )
             timings["mask"] = (time.perf_counter() - tm0) * 1e3
         timings["map_back"] = (time.perf_counter() - t) * 1e3 - timings["mask"]
         return Keypoints2p5D(
-            camera=frame.camera, timestamp_ns=frame.timestamp_ns, uv_px=uv26, rel_depth=rel, conf=c26,
-            world_m=world, mask=mask, presence=float(res.get("presence", 1.0)), seq=frame.seq, timings_ms=timings,
+            camera=frame.camera,
+            timestamp_ns=frame.timestamp_ns,
+            uv_px=uv26,
+            rel_depth=rel,
+            conf=c26,
+            world_m=world,
+            mask=mask,
+            presence=float(res.get("presence", 1.0)),
+            seq=frame.seq,
+            timings_ms=timings,
         )
 
     @property

@@ -49,7 +49,9 @@ class Roi:
     def image_to_crop(self, crop_size: int) -> np.ndarray:
         return cv2.invertAffineTransform(self.crop_to_image(crop_size))
 
-    def crop(self, image: np.ndarray, crop_size: int, border=0, antialias: bool = False) -> np.ndarray:
+    def crop(
+        self, image: np.ndarray, crop_size: int, border=0, antialias: bool = False
+    ) -> np.ndarray:
         """One affine warp of the region into a (crop_size, crop_size) image.
 
         ``antialias``: when the region is more than twice the crop, the image is
@@ -66,8 +68,12 @@ class Roi:
             A[:, :2] = A[:, :2] / f
             image = small
         return cv2.warpAffine(
-            image, A, (crop_size, crop_size),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_CONSTANT, borderValue=border,
+            image,
+            A,
+            (crop_size, crop_size),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=border,
         )
 
     def points_to_image(self, uv_crop: np.ndarray, crop_size: int) -> np.ndarray:
@@ -84,7 +90,12 @@ class Roi:
     def corners(self) -> np.ndarray:
         ex, ey = self.axes()
         h = self.size / 2
-        return np.array([self.center + h * (sx * ex + sy * ey) for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        return np.array(
+            [
+                self.center + h * (sx * ex + sy * ey)
+                for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))
+            ]
+        )
 
 
 def rotation_from_up(up: np.ndarray) -> float:
@@ -101,7 +112,11 @@ def roi_from_points(center: np.ndarray, scale_point: np.ndarray, enlarge: float)
 
 
 def roi_from_body(
-    uv: np.ndarray, conf: np.ndarray, min_conf: float = 0.3, torso_factor: float = 2.1, enlarge: float = 1.15
+    uv: np.ndarray,
+    conf: np.ndarray,
+    min_conf: float = 0.3,
+    torso_factor: float = 2.1,
+    enlarge: float = 1.15,
 ) -> Roi | None:
     """Region from the body's own geometry (Halpe-26 keypoints in image pixels).
 

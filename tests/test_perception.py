@@ -32,7 +32,9 @@ HM = 8  # heatmap side
 IN = 16  # input side
 
 
-def _tiny_model(tmp_path, hm: np.ndarray, dm: np.ndarray, name="tiny", spec_extra="", input_name="image"):
+def _tiny_model(
+    tmp_path, hm: np.ndarray, dm: np.ndarray, name="tiny", spec_extra="", input_name="image"
+):
     """An ONNX model whose outputs are known constants (plus 0 * mean(input), so they depend on it).
     Returns the spec path."""
     k = hm.shape[1]
@@ -146,7 +148,9 @@ def test_heatmap_model_plugs_into_the_detector_without_code(tmp_path):
     kp = det.process(Frame("c0", img, 123, 7))
     assert kp is not None and kp.timestamp_ns == 123 and kp.seq == 7
     sc = IN / HM
-    for name, (r, c) in zip(["hip", "l_shoulder", "r_shoulder", "l_hip", "r_hip"], peaks, strict=False):
+    for name, (r, c) in zip(
+        ["hip", "l_shoulder", "r_shoulder", "l_hip", "r_hip"], peaks, strict=False
+    ):
         i = HALPE_INDEX[name]
         crop_uv = np.array([(c + 0.5) * sc - 0.5, (r + 0.5) * sc - 0.5])
         assert kp.uv_px[i] == pytest.approx((crop_uv + 0.5) * 2 - 0.5, abs=1e-6)
@@ -185,7 +189,9 @@ def test_mismatching_input_and_output_names_are_clear_model_errors(tmp_path):
 def test_providers_fall_back_to_cpu_and_threads_apply(tmp_path):
     k = len(K_NAMES)
     spec = _tiny_model(tmp_path, _peaked(k, [(0, 0)] * k), np.zeros((1, k, HM, HM)))
-    m = OnnxModel(spec, providers=["CUDAExecutionProvider", "CPUExecutionProvider"], intra_op_threads=2)
+    m = OnnxModel(
+        spec, providers=["CUDAExecutionProvider", "CPUExecutionProvider"], intra_op_threads=2
+    )
     assert m.providers[-1] == "CPUExecutionProvider"
     assert m.input_shape == (1, 3, IN, IN)
     x = m.preprocess(np.full((IN, IN, 3), 255, np.uint8))
@@ -227,7 +233,9 @@ def test_shipped_blazepose_models_load_and_check_against_spec():
     from mocapd.fitting.detector import BlazePoseDetector, ssd_anchors
 
     assert ssd_anchors().shape == (2254, 2)
-    d = BlazePoseDetector(m.spec.path.parent / m.spec.extra["detector"]["file"], m.spec.extra["detector"])
+    d = BlazePoseDetector(
+        m.spec.path.parent / m.spec.extra["detector"]["file"], m.spec.extra["detector"]
+    )
     assert d.detect(np.zeros((64, 48, 3), np.uint8)) == []
 
 
@@ -354,8 +362,15 @@ def test_lift_relative_depth_pixels_and_iqbal_closed_form():
 
 def test_detector_reports_the_depth_unit_for_lifting(tmp_path):
     k = len(K_NAMES)
-    spec = _tiny_model(tmp_path, _peaked(k, [(0, 0)] * k), np.zeros((1, k, HM, HM)), spec_extra='depth_unit = "bone"')
-    det = PersonKeypointDetector(ModelConfig(path=str(spec), detector="none", warmup_runs=0), with_mask=False)
+    spec = _tiny_model(
+        tmp_path,
+        _peaked(k, [(0, 0)] * k),
+        np.zeros((1, k, HM, HM)),
+        spec_extra='depth_unit = "bone"',
+    )
+    det = PersonKeypointDetector(
+        ModelConfig(path=str(spec), detector="none", warmup_runs=0), with_mask=False
+    )
     assert det.depth_unit == "bone"
     bp = PersonKeypointDetector(ModelConfig(warmup_runs=0), with_mask=False)
     assert bp.depth_unit == "pixels"

@@ -77,7 +77,9 @@ def demo_run(pose2sim_demo):
 
     out["cam_list"] = [cams[v] for v in VIEWS]
     # outlier views: > 25 px (2.5 % of the ~1000 px person) from the consensus of the others
-    out["xyz"], out["xyz_conf"], out["used"] = triangulate_frames(out["cam_list"], uv, conf, max_error_px=25.0)
+    out["xyz"], out["xyz_conf"], out["used"] = triangulate_frames(
+        out["cam_list"], uv, conf, max_error_px=25.0
+    )
     return out
 
 
@@ -107,14 +109,19 @@ def test_four_views_agree_through_the_reference_calibration(demo_run):
 
     uv, conf, xyz = demo_run["uv"], demo_run["conf"], demo_run["xyz"]
     C, T = conf.shape[:2]
-    err = reprojection_error(demo_run["cam_list"], xyz.reshape(-1, 3), uv.reshape(C, -1, 2), conf.reshape(C, -1))
+    err = reprojection_error(
+        demo_run["cam_list"], xyz.reshape(-1, 3), uv.reshape(C, -1, 2), conf.reshape(C, -1)
+    )
     err = err.reshape(C, T, 26)
     m = (conf > 0) & np.isfinite(err)
     med = float(np.median(err[m]))
     med_inl = float(np.median(err[m & demo_run["used"]]))
     per_view = [float(np.median(err[c][m[c]])) for c in range(C)]
-    print(f"4-view agreement: median {med:.2f} px (inlier views {med_inl:.2f} px), per view {np.round(per_view, 1)}")
-    assert m.sum() > 0.8 * C * T * 20  # nearly every frame of every view has its ~23 keypoints in the test
+    print(
+        f"4-view agreement: median {med:.2f} px (inlier views {med_inl:.2f} px), per view {np.round(per_view, 1)}"
+    )
+    # nearly every frame of every view has its ~23 keypoints in the test
+    assert m.sum() > 0.8 * C * T * 20
     assert med < AGREEMENT_BOUND_PX
     assert max(per_view) < 1.5 * AGREEMENT_BOUND_PX
     # most keypoints are triangulated from at least 3 views
@@ -157,7 +164,7 @@ def test_person_mask_comes_out_full_size(pose2sim_demo):
     assert kp.mask.shape == frames[0].shape[:2] and kp.mask.dtype == np.float32
     assert 0.0 <= kp.mask.min() and kp.mask.max() <= 1.0
     u, v = np.round(kp.uv_px[PELVIS]).astype(int)
-    assert kp.mask[v - 5: v + 6, u - 5: u + 6].mean() > 0.5  # the body is in the mask
+    assert kp.mask[v - 5 : v + 6, u - 5 : u + 6].mean() > 0.5  # the body is in the mask
     frac = (kp.mask > 0.5).mean()
     assert 0.01 < frac < 0.3, frac
     # a corner of the room far from the person is not
@@ -187,8 +194,10 @@ def test_lifting_relative_depth_beats_world_landmarks_against_triangulation(demo
                     rel[m].append(np.linalg.norm(d, axis=-1).mean())
     med = {m: float(np.median(e)) for m, e in errs.items()}
     rr = {m: float(np.median(e)) for m, e in rel.items()}
-    print(f"root depth error: rel_depth {100 * med['rel_depth']:.1f} %, world {100 * med['world']:.1f} %; "
-          f"root-relative error: rel_depth {1000 * rr['rel_depth']:.0f} mm, world {1000 * rr['world']:.0f} mm")
+    print(
+        f"root depth error: rel_depth {100 * med['rel_depth']:.1f} %, world {100 * med['world']:.1f} %; "
+        f"root-relative error: rel_depth {1000 * rr['rel_depth']:.0f} mm, world {1000 * rr['world']:.0f} mm"
+    )
     assert len(errs["auto"]) > 300
     assert med["rel_depth"] < med["world"]
     assert med["auto"] == pytest.approx(med["rel_depth"])
@@ -202,11 +211,27 @@ def test_keypoints_verb_writes_the_npz_and_overlay(pose2sim_demo, tmp_path):
     v = pose2sim_demo / "videos" / "cam02.mp4"
     out = tmp_path / "kp.npz"
     ov = tmp_path / "ov.mp4"
-    rc = main(["keypoints", str(v), "--out", str(out), "--overlay", str(ov), "--max-frames", "8",
-               "--camera-calib", str(pose2sim_demo / "calibration" / "Calib.qca.txt")])
+    rc = main(
+        [
+            "keypoints",
+            str(v),
+            "--out",
+            str(out),
+            "--overlay",
+            str(ov),
+            "--max-frames",
+            "8",
+            "--camera-calib",
+            str(pose2sim_demo / "calibration" / "Calib.qca.txt"),
+        ]
+    )
     assert rc == 0
     z = np.load(out)
-    assert z["kp2d"].shape == (8, 26, 2) and z["conf"].shape == (8, 26) and z["kp3d"].shape == (8, 26, 3)
+    assert (
+        z["kp2d"].shape == (8, 26, 2)
+        and z["conf"].shape == (8, 26)
+        and z["kp3d"].shape == (8, 26, 3)
+    )
     assert z["timestamps_ns"].shape == (8,) and np.all(np.diff(z["timestamps_ns"]) > 0)
     assert str(z["camera"]) == "cam02" and z["found"].all()
     depth = z["kp3d"][:, PELVIS, 2]

@@ -39,7 +39,13 @@ MEMBERS = {
     "detector": "mediapipe/modules/pose_detection/pose_detection.tflite",
 }
 OUT_NAMES = {"landmark": "blazepose_full.onnx", "detector": "blazepose_detector.onnx"}
-PINS = ["tensorflow-cpu==2.21.0", "tf2onnx==1.17.0", "onnx==1.23.2", "onnxruntime==1.32.0", "flatbuffers==26.12.11"]
+PINS = [
+    "tensorflow-cpu==2.21.0",
+    "tf2onnx==1.17.0",
+    "onnx==1.23.2",
+    "onnxruntime==1.32.0",
+    "flatbuffers==26.12.11",
+]
 OPSET = 17
 
 
@@ -100,7 +106,9 @@ def densify_fp16(src: Path, dst: Path) -> int:
     interp.invoke()
 
     model = schema.ModelT.InitFromObj(schema.Model.GetRootAsModel(src.read_bytes(), 0))
-    code = {i: max(oc.builtinCode, oc.deprecatedBuiltinCode) for i, oc in enumerate(model.operatorCodes)}
+    code = {
+        i: max(oc.builtinCode, oc.deprecatedBuiltinCode) for i, oc in enumerate(model.operatorCodes)
+    }
     DENSIFY, DEQUANTIZE = schema.BuiltinOperator.DENSIFY, schema.BuiltinOperator.DEQUANTIZE
     sg = model.subgraphs[0]
 
@@ -133,8 +141,17 @@ def densify_fp16(src: Path, dst: Path) -> int:
 
 def convert(tflite: Path, onnx_path: Path) -> None:
     subprocess.run(
-        [sys.executable, "-m", "tf2onnx.convert", "--tflite", str(tflite), "--output", str(onnx_path),
-         "--opset", str(OPSET)],
+        [
+            sys.executable,
+            "-m",
+            "tf2onnx.convert",
+            "--tflite",
+            str(tflite),
+            "--output",
+            str(onnx_path),
+            "--opset",
+            str(OPSET),
+        ],
         check=True,
     )
 
@@ -163,7 +180,10 @@ def canonicalise(onnx_path: Path) -> None:
             node.input[j] = nm(x)
         for j, x in enumerate(node.output):
             node.output[j] = nm(x)
-    inits = sorted(g.initializer, key=lambda t: int(names.get(t.name, "t999999")[1:]) if t.name in names else 10**9)
+    inits = sorted(
+        g.initializer,
+        key=lambda t: int(names.get(t.name, "t999999")[1:]) if t.name in names else 10**9,
+    )
     for t in inits:
         t.name = nm(t.name)
     del g.initializer[:]
@@ -186,11 +206,22 @@ def store_fp16(onnx_path: Path) -> dict:
     new_inits, casts, done, kept = [], [], 0, 0
     for init in g.initializer:
         a = numpy_helper.to_array(init)
-        if a.dtype == np.float32 and a.size >= 64 and np.array_equal(a.astype(np.float16).astype(np.float32), a):
+        if (
+            a.dtype == np.float32
+            and a.size >= 64
+            and np.array_equal(a.astype(np.float16).astype(np.float32), a)
+        ):
             h = numpy_helper.from_array(a.astype(np.float16), init.name + "__fp16")
             new_inits.append(h)
-            casts.append(helper.make_node("Cast", [h.name], [init.name], to=onnx.TensorProto.FLOAT,
-                                          name=init.name + "__cast"))
+            casts.append(
+                helper.make_node(
+                    "Cast",
+                    [h.name],
+                    [init.name],
+                    to=onnx.TensorProto.FLOAT,
+                    name=init.name + "__cast",
+                )
+            )
             done += 1
         else:
             new_inits.append(init)
@@ -239,13 +270,21 @@ def notice(rec: dict, licence: str) -> str:
     rows = []
     for _key, e in rec["models"].items():
         if "onnx" in e:
-            rows.append(f"| `{e['onnx']}` | `{e['member']}` | `{e['tflite_sha256']}` | `{e['onnx_sha256']}` | {e['onnx_bytes']} |")
+            rows.append(
+                f"| `{e['onnx']}` | `{e['member']}` | `{e['tflite_sha256']}` | `{e['onnx_sha256']}` | {e['onnx_bytes']} |"
+            )
         else:
-            rows.append(f"| (failed: {e.get('error', '?')}) | `{e['member']}` | `{e['tflite_sha256']}` | | |")
+            rows.append(
+                f"| (failed: {e.get('error', '?')}) | `{e['member']}` | `{e['tflite_sha256']}` | | |"
+            )
     conv = ", ".join(f"{k} {v}" for k, v in rec["converter"].items())
     diffs = "\n".join(
         f"- {k}: max |ONNX − TFLite| per output on a random input: "
-        + ", ".join(f"{n} {v:.2g}" for n, v in e.get("check_vs_tflite", {}).get("max_abs_diff", {}).items() if v is not None)
+        + ", ".join(
+            f"{n} {v:.2g}"
+            for n, v in e.get("check_vs_tflite", {}).get("max_abs_diff", {}).items()
+            if v is not None
+        )
         for k, e in rec["models"].items()
     )
     return f"""# BlazePose GHUM (full) and the BlazePose person detector, as ONNX
@@ -254,9 +293,9 @@ Written by `tools/export_blazepose.py` (do not edit by hand; run the tool again)
 
 ## Provenance
 
-- Source: the `mediapipe==0.10.14` wheel from PyPI, `{rec['wheel']}`
-  (SHA-256 `{rec['wheel_sha256']}`).
-- Converted with {conv}; ONNX opset {rec['opset']}; `PYTHONHASHSEED=0` for byte-identical output.
+- Source: the `mediapipe==0.10.14` wheel from PyPI, `{rec["wheel"]}`
+  (SHA-256 `{rec["wheel_sha256"]}`).
+- Converted with {conv}; ONNX opset {rec["opset"]}; `PYTHONHASHSEED=0` for byte-identical output.
 - The detector's weights are sparse fp16 tensors (`DENSIFY` → `DEQUANTIZE`), which a plain
   `tf2onnx --tflite` run cannot read; the tool densifies them first through the TFLite
   interpreter (XNNPACK off) and rewrites the flatbuffer with plain fp32 constants.
@@ -295,7 +334,10 @@ def inner(args) -> int:
     record = {
         "wheel": whl.name,
         "wheel_sha256": sha256(whl),
-        "converter": {k: md.version(k) for k in ("tensorflow-cpu", "tf2onnx", "onnx", "onnxruntime", "flatbuffers")},
+        "converter": {
+            k: md.version(k)
+            for k in ("tensorflow-cpu", "tf2onnx", "onnx", "onnxruntime", "flatbuffers")
+        },
         "opset": OPSET,
         "models": {},
     }
@@ -325,7 +367,9 @@ def inner(args) -> int:
             entry["onnx_bytes"] = onnx_path.stat().st_size
             entry["check_vs_tflite"] = check(src, onnx_path)
             record["models"][key] = entry
-            print(f"[export] {key}: {onnx_path} {entry['onnx_bytes']} B  {entry['check_vs_tflite']['max_abs_diff']}")
+            print(
+                f"[export] {key}: {onnx_path} {entry['onnx_bytes']} B  {entry['check_vs_tflite']['max_abs_diff']}"
+            )
     (VENV / "blazepose_export.json").write_text(json.dumps(record, indent=1, default=str) + "\n")
     with zipfile.ZipFile(whl) as z:
         licence = z.read("mediapipe-0.10.14.dist-info/LICENSE").decode()
@@ -334,15 +378,24 @@ def inner(args) -> int:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--no-venv", action="store_true", help="run in the current interpreter (has TF + tf2onnx)")
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--no-venv", action="store_true", help="run in the current interpreter (has TF + tf2onnx)"
+    )
     args = ap.parse_args()
     if args.no_venv or os.environ.get("_MOCAPD_EXPORT_INNER"):
         return inner(args)
     py = ensure_venv()
     # PYTHONHASHSEED: tf2onnx's optimisers iterate sets; a fixed seed gives byte-identical files
-    env = dict(os.environ, _MOCAPD_EXPORT_INNER="1", CUDA_VISIBLE_DEVICES="", PYTHONHASHSEED="0",
-               TF_ENABLE_ONEDNN_OPTS="0")
+    env = dict(
+        os.environ,
+        _MOCAPD_EXPORT_INNER="1",
+        CUDA_VISIBLE_DEVICES="",
+        PYTHONHASHSEED="0",
+        TF_ENABLE_ONEDNN_OPTS="0",
+    )
     return subprocess.run([str(py), str(Path(__file__).resolve())], env=env).returncode
 
 
