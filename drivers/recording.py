@@ -42,6 +42,7 @@ import struct
 import threading
 import time
 import warnings
+import weakref
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -272,7 +273,9 @@ class McapRecorder:
         self._closed = False
         self._stop = threading.Event()
         self._w.flush()
-        self._flusher = threading.Thread(target=self._flush_loop, name="mcap-flush", daemon=True)
+        # the flusher holds only a weak reference, so a dropped recorder is finalised (and closed)
+        self._flusher = threading.Thread(target=McapRecorder._flush_loop, args=(weakref.ref(self), self._stop,
+                                         max(0.01, self.cfg.chunk_seconds / 4)), name="mcap-flush", daemon=True)
         self._flusher.start()
 
     # ----------------------------------------------------------- plumbing
@@ -308,9 +311,13 @@ class McapRecorder:
         self._w.flush()
         self._pending_since = None
 
-    def _flush_loop(self) -> None:
-        period = max(0.01, self.cfg.chunk_seconds / 4)
-        while not self._stop.wait(period):
+    @staticmethod
+    def _flush_loop(ref, stop: threading.Event, period: float) -> None:
+        """Close a chunk that has been open for ``chunk_seconds``, also when no more writes come."""
+        while not stop.wait(period):
+            self = ref()
+            if self is None:
+                return
             with self._lock:
                 if self._closed:
                     return
@@ -319,6 +326,7 @@ class McapRecorder:
                         self._flush_locked()
                     except OSError as e:  # reported on the next write / close
                         log.error("recording %s: flush failed: %s", self.path, e)
+            del self
 
     # ------------------------------------------------------------- public
     def write_frame(self, frame: Frame) -> None:
@@ -410,6 +418,10 @@ class McapRecorder:
     def __del__(self) -> None:
         if not getattr(self, "_closed", True):
             warnings.warn(f"recording {self.path} was never closed", ResourceWarning, stacklevel=2)
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001 - a finaliser must not raise
+                pass
 
 
 # ------------------------------------------------------------------- reader

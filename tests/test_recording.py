@@ -18,7 +18,13 @@ from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.config import CameraConfig, RecordingConfig
 from mocapd.daemon.errors import RecordingError
 from mocapd.drivers.cameras import open_camera
-from mocapd.drivers.recording import SCHEMAS, McapRecorder, iter_recording, read_calibration, read_recording
+from mocapd.drivers.recording import (
+    SCHEMAS,
+    McapRecorder,
+    iter_recording,
+    read_calibration,
+    read_recording,
+)
 from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS, BodyPose, Keypoints2p5D, Keypoints3D
 
 RNG = np.random.default_rng(7)
@@ -199,6 +205,21 @@ def test_corrupt_chunk_stops_with_earlier_chunks_kept(tmp_path, frames):
     path.write_bytes(bytes(data))
     r = read_recording(path, images=False)
     assert not r.complete and r.report.messages > 0 and r.lost_bytes > 0
+
+
+def test_dropped_recorder_warns_and_finishes_the_file(tmp_path, frames):
+    import gc
+    import warnings
+
+    rec = McapRecorder(tmp_path / "d.mcap")
+    rec.write_frame(frames[0])
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        del rec
+        gc.collect()
+    assert any("never closed" in str(x.message) for x in w)
+    r = read_recording(tmp_path / "d.mcap")
+    assert r.complete and len(r.frames["a"]) == 1
 
 
 def test_not_mcap_is_an_error(tmp_path):
