@@ -1,7 +1,8 @@
 """Video files (``kind = "video"``) and image folders (``kind = "images"``).
 
 Both play on a timeline ``t0 + pts``: ``t0`` is the host monotonic time of the
-first frame, ``pts`` the frame's time in the file (index / fps). With
+first frame, ``pts`` the frame's time in the file (a video's own frame times
+when the container gives them, else index / fps). With
 ``realtime = true`` a frame is delivered when its time comes (the recorded
 timing); with ``realtime = false`` as fast as the reader asks, still stamped
 on the same timeline, so several files of one take stay in step for the
@@ -92,6 +93,7 @@ class VideoFileCamera(_TimelineSource):
         super().__init__(cfg, camera_model)
         self._cap: cv2_capture.Capture | None = None
         self._index = 0
+        self._file_pts = -1
         self._fps = cfg.fps
         self.frame_count: int | None = None
 
@@ -104,6 +106,7 @@ class VideoFileCamera(_TimelineSource):
         n = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
         self.frame_count = n if n > 0 else None
         self._index = 0
+        self._file_pts = -1
 
     def _frame_period_ns(self) -> int:
         return int(round(1e9 / self._fps))
@@ -119,7 +122,15 @@ class VideoFileCamera(_TimelineSource):
             raise EndOfStream() from None
         i = self._index
         self._index += 1
-        return img, int(round(i * 1e9 / self._fps)), {"index": i, "pos_ms": pos_ms}
+        pts = int(round(i * 1e9 / self._fps))
+        if pos_ms is not None:
+            # the container's own frame time (right for variable-rate files), while it moves forward
+            t = int(round(pos_ms * 1e6))
+            if self._file_pts < t < pts + 10_000_000_000:
+                pts = t
+        pts = max(pts, self._file_pts + 1) if i else pts
+        self._file_pts = pts
+        return img, pts, {"index": i, "pos_ms": pos_ms}
 
     def _rewind(self) -> None:
         self._close_internal()
