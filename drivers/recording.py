@@ -15,6 +15,7 @@ topic                     schema                        payload
 ``/<camera>/calibration`` ``foxglove.CameraCalibration`` K, D, P of the camera
 ``/calibration``          ``mocapd.Calibration``        every camera, with R, t
 ``/<camera>/keypoints``   ``mocapd.Keypoints2p5D``      uv, rel. depth, conf
+``/<camera>/annotations`` ``foxglove.ImageAnnotations`` the keypoints drawn on the image
 ``/keypoints3d``          ``mocapd.Keypoints3D``        xyz (m), conf, views
 ``/pose``                 ``mocapd.SmplPose``           SMPL pose, shape, joints
 ``/skeleton``             ``foxglove.FrameTransforms``  one transform per joint
@@ -85,6 +86,10 @@ def camera_info_topic(camera: str) -> str:
     return f"/{camera}/calibration"
 
 
+def annotations_topic(camera: str) -> str:
+    return f"/{camera}/annotations"
+
+
 def skeleton_topic(pose_topic: str) -> str:
     return TOPIC_SKELETON if pose_topic == TOPIC_POSE else f"{pose_topic}/skeleton"
 
@@ -93,6 +98,7 @@ def skeleton_topic(pose_topic: str) -> str:
 _TIME = {"type": "object", "title": "time", "properties": {
     "sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}}
 _NUMS = {"type": "array", "items": {"type": ["number", "null"]}}
+_COLOR = {"title": "foxglove.Color", "type": "object", "properties": {k: {"type": "number"} for k in "rgba"}}
 
 
 def _nested(depth: int) -> dict:
@@ -132,6 +138,19 @@ SCHEMAS: dict[str, dict] = {
                     k: {"type": "number"} for k in "xyz"}},
                 "rotation": {"title": "foxglove.Quaternion", "type": "object", "properties": {
                     k: {"type": "number"} for k in "xyzw"}}}}}}},
+    "foxglove.ImageAnnotations": {
+        "title": "foxglove.ImageAnnotations", "description": "Array of annotations for a 2D image", "type": "object",
+        "properties": {
+            "circles": {"type": "array", "items": {"type": "object"}},
+            "points": {"type": "array", "items": {
+                "title": "foxglove.PointsAnnotation", "type": "object", "properties": {
+                    "timestamp": _TIME, "type": {"type": "integer", "description": "0 unknown, 1 points, "
+                                                 "2 line loop, 3 line strip, 4 line list"},
+                    "points": {"type": "array", "items": {"type": "object", "properties": {
+                        "x": {"type": "number"}, "y": {"type": "number"}}}},
+                    "outline_color": _COLOR, "outline_colors": {"type": "array", "items": _COLOR},
+                    "fill_color": _COLOR, "thickness": {"type": "number"}}}},
+            "texts": {"type": "array", "items": {"type": "object"}}}},
     # the project's schemas
     "mocapd.Calibration": {
         "title": "mocapd.Calibration", "type": "object",
@@ -208,6 +227,24 @@ def camera_info_payload(c: CameraModel, ts_ns: int) -> dict:
     P = [K[0], K[1], K[2], 0.0, K[3], K[4], K[5], 0.0, K[6], K[7], K[8], 0.0]
     return {"timestamp": _time(ts_ns), "frame_id": c.name, "width": c.size_wh[0], "height": c.size_wh[1],
             "distortion_model": model, "D": d, "K": K, "R": np.eye(3).ravel().tolist(), "P": P}
+
+
+def annotations_payload(kp: Keypoints2p5D, min_conf: float = 0.3) -> dict:
+    """foxglove.ImageAnnotations of 2D keypoints: the confident points and the Halpe
+    bones between them, drawn over ``/<camera>/image`` in Foxglove's Image panel."""
+    from mocapd.fitting.types import HALPE_BONES
+
+    ts = _time(kp.timestamp_ns)
+    ok = np.isfinite(kp.uv_px).all(1) & (kp.conf >= min_conf)
+    pts = [{"x": float(x), "y": float(y)} for (x, y), g in zip(kp.uv_px, ok, strict=True) if g]
+    lines = [{"x": float(kp.uv_px[i, 0]), "y": float(kp.uv_px[i, 1])}
+             for a, b in HALPE_BONES if ok[a] and ok[b] for i in (a, b)]
+    green = {"r": 0.1, "g": 1.0, "b": 0.3, "a": 1.0}
+    return {"circles": [], "texts": [], "points": [
+        {"timestamp": ts, "type": 4, "points": lines, "outline_color": {"r": 1.0, "g": 0.8, "b": 0.1, "a": 1.0},
+         "thickness": 2.0},
+        {"timestamp": ts, "type": 1, "points": pts, "outline_color": green, "fill_color": green,
+         "thickness": 4.0}]}
 
 
 def skeleton_payload(pose: BodyPose, prefix: str = "") -> dict:
@@ -367,6 +404,8 @@ class McapRecorder:
             "kind": "mocapd.keypoints2p5d", "timestamp": _time(kp.timestamp_ns), "timestamp_ns": kp.timestamp_ns,
             "camera": kp.camera, "seq": kp.seq, "uv_px": _arr(kp.uv_px), "rel_depth": _arr(kp.rel_depth),
             "conf": _arr(kp.conf), "world_m": _arr(kp.world_m), "presence": float(kp.presence)}, kp.timestamp_ns)
+        self._write(annotations_topic(kp.camera), "foxglove.ImageAnnotations", annotations_payload(kp),
+                    kp.timestamp_ns)
 
     def write_keypoints3d(self, kp: Keypoints3D) -> None:
         self._write(TOPIC_KEYPOINTS3D, "mocapd.Keypoints3D", {

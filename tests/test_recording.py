@@ -79,7 +79,7 @@ def test_round_trip_every_topic(tmp_path, frames):
     r = read_recording(path)
     assert r.complete and r.lost_bytes == 0 and r.lost_messages == 0
     assert set(r.topics) == {"/calibration", "/a/calibration", "/b/calibration", "/a/image", "/a/depth",
-                             "/a/keypoints", "/keypoints3d", "/pose", "/skeleton", "/pose_refined",
+                             "/a/keypoints", "/a/annotations", "/keypoints3d", "/pose", "/skeleton", "/pose_refined",
                              "/pose_refined/skeleton"}
     assert r.cameras == ["a"] and len(r.frames["a"]) == 5
     for f, g in zip(frames, r.frames["a"], strict=True):
@@ -109,6 +109,8 @@ def test_file_is_standard_mcap_with_foxglove_schemas(tmp_path, frames):
         for i, f in enumerate(frames):
             rec.write_frame(f)
             rec.write_pose(pose(f.timestamp_ns, i))
+            k = kp2("a", f.timestamp_ns, i)
+            rec.write_keypoints(Keypoints2p5D("a", k.timestamp_ns, k.uv_px, k.rel_depth, np.ones(26)))
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
@@ -128,6 +130,10 @@ def test_file_is_standard_mcap_with_foxglove_schemas(tmp_path, frames):
             if sch.name == "foxglove.CompressedImage":
                 assert payload["format"] in ("jpeg", "png") and isinstance(payload["data"], str)
                 assert set(payload["timestamp"]) == {"sec", "nsec"}
+            if sch.name == "foxglove.ImageAnnotations":
+                lines, points = payload["points"]
+                assert lines["type"] == 4 and len(lines["points"]) % 2 == 0 and points["type"] == 1
+                assert len(points["points"]) == 26                 # every keypoint confident here
             if sch.name.startswith("mocapd."):
                 assert payload["kind"] == props["kind"]["const"]
     assert set(SCHEMAS) >= set(schemas)
