@@ -134,6 +134,14 @@ class BodyModel:
         self.keypoint_names = tuple(str(n) for n in keypoint_names)
         self.meta = dict(meta or {})
         self._validate()
+        # Rows meant to sum to 1 (skin weights; regressors that are affine averages)
+        # are renormalised in float64, so float32 storage does not leak into the
+        # translation part (keypoints then equal kp_regressor @ vertices to ~1e-15).
+        self.weights /= self.weights.sum(1, keepdims=True)
+        for reg in (self.J_regressor, self.kp_regressor):
+            rs = reg.sum(1, keepdims=True)
+            near = np.abs(rs - 1.0) < 1e-3
+            reg /= np.where(near, rs, 1.0)
         # precomputed: joints of the template and per beta
         self._J_template = self.J_regressor @ self.v_template  # (24, 3)
         self._J_dirs = np.einsum("jv,vcb->jcb", self.J_regressor, self.shapedirs)  # (24, 3, B)
@@ -179,13 +187,14 @@ class BodyModel:
         for nm in ("v_template", "shapedirs", "J_regressor", "weights", "kp_regressor"):
             if not np.all(np.isfinite(getattr(self, nm))):
                 raise ModelError(f"body model {self.name!r}: {nm} has NaN/inf")
+        if np.any(self.weights.sum(1) <= 0):
+            raise ModelError(f"body model {self.name!r}: a vertex has no skin weight")
 
     def _build_pairs(self) -> KeypointPairs:
         K, W = self.kp_regressor, self.weights
         C = K @ W  # (26, 24) summed weight per (keypoint, joint)
-        # every vertex a keypoint touches contributes; keep pairs with any weight
-        mask = np.abs(C) > 1e-12
-        mask |= (np.abs(K) @ np.abs(W)) > 1e-12
+        # keep every pair with any weight at all, so the result stays exact
+        mask = (np.abs(K) @ np.abs(W)) > 0.0
         kp_idx, j_idx = np.nonzero(mask)
         # p_kj = sum_i K_ki w_ij v_i
         KW = K[kp_idx] * W[:, j_idx].T  # (N, V)
@@ -406,7 +415,7 @@ class BodyModel:
 def _dense(a, dtype) -> np.ndarray:
     if hasattr(a, "toarray"):  # scipy.sparse
         a = a.toarray()
-    return np.ascontiguousarray(a, dtype=dtype)
+    return np.array(a, dtype=dtype, order="C", copy=True)  # own copy: normalised in place
 
 
 def save_body_model(model: BodyModel, path, dtype=np.float32, compress: bool = True) -> Path:
