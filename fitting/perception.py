@@ -50,7 +50,13 @@ class PersonKeypointDetector:
     """
 
     def __init__(
-        self, cfg, with_mask: bool = True, min_roi_frac: float = 0.08, body_floor: float = 0.7
+        self,
+        cfg,
+        with_mask: bool = True,
+        min_roi_frac: float = 0.08,
+        body_floor: float = 0.7,
+        max_jump: float = 1.0,
+        reacquire_frames: int = 30,
     ):
         self.cfg = cfg
         self.spec = load_spec(cfg.path)
@@ -60,6 +66,8 @@ class PersonKeypointDetector:
         self.with_mask = with_mask
         self.min_roi_frac = min_roi_frac
         self.body_floor = body_floor
+        self.max_jump = max_jump
+        self.reacquire_frames = reacquire_frames
         self.roi_cfg = self.spec.extra.get("roi", {})
         main = self.spec.output(self.spec.main_kind)
         default_unit = "pixels" if main.get("depth_in_crop_pixels", False) else "metres"
@@ -90,18 +98,24 @@ class PersonKeypointDetector:
         self.frames = 0
         self.detections = 0
         self.losses = 0
+        self.missed = 0  # consecutive frames without the person
 
     # ------------------------------------------------------------------ steps
     def _pick(self, dets: list[Detection], img_wh) -> Detection | None:
+        """The detection to follow: at start (or after a long loss) the most confident
+        larger person; after a short loss only one near where the followed person was
+        (within ``max_jump`` of its region size), so a bystander is not taken instead."""
         if not dets:
             return None
-        if self.last_center is None:
+        if self.last_center is None or self.missed >= self.reacquire_frames:
             # start: the most confident, larger person (a bystander in the back is smaller)
             return max(dets, key=lambda d: d.score * d.roi.size)
         ref = self.last_size or max(img_wh)
-        return min(
-            dets, key=lambda d: np.hypot(*(d.roi.center - self.last_center)) / ref - 0.5 * d.score
-        )
+        dist = {id(d): np.hypot(*(d.roi.center - self.last_center)) / ref for d in dets}
+        near = [d for d in dets if dist[id(d)] <= self.max_jump]
+        if not near:
+            return None
+        return min(near, key=lambda d: dist[id(d)] - 0.5 * d.score)
 
     def _infer(self, image: np.ndarray, roi: Roi) -> tuple[dict, dict]:
         S = self.spec.width
@@ -152,7 +166,8 @@ class PersonKeypointDetector:
         timings = {"crop": 0.0, "inference": 0.0, "decode": 0.0, "detect": 0.0, "mask": 0.0}
         res = None
         roi = self.roi
-        for attempt in range(2):
+        for _attempt in range(2):
+            from_detection = roi is None
             if roi is None:
                 if self.detector is None:
                     roi = Roi((wh[0] - 1) / 2, (wh[1] - 1) / 2, float(max(wh)), 0.0)  # whole image
@@ -170,16 +185,18 @@ class PersonKeypointDetector:
             if r.get("presence", 1.0) >= self.cfg.min_presence:
                 res = r
                 break
-            # lost: forget the region, detect again on this frame (once)
+            # lost: forget the region; a tracked region gets one detection on this frame
             if self.roi is not None:
                 self.losses += 1
             self.roi = None
             roi = None
-            if attempt == 0 and self.detector is None:
+            if from_detection:
                 break
         if res is None:
             self.roi = None
+            self.missed += 1
             return None
+        self.missed = 0
 
         S = self.spec.width
         t = time.perf_counter()

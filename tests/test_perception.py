@@ -277,11 +277,18 @@ def test_picking_keeps_the_followed_person():
     from mocapd.fitting.detector import Detection
 
     det = PersonKeypointDetector.__new__(PersonKeypointDetector)
+    det.max_jump, det.reacquire_frames, det.missed = 1.0, 30, 1
     det.last_center = np.array([300.0, 900.0])
     det.last_size = 900.0
     near = Detection(0.6, np.zeros(4), Roi(320, 880, 900, 0))
-    bystander = Detection(0.95, np.zeros(4), Roi(40, 600, 500, 0))
+    bystander = Detection(0.95, np.zeros(4), Roi(40, 600, 300, 0))
+    far = Detection(0.95, np.zeros(4), Roi(1050, 1900, 900, 0))
     assert det._pick([bystander, near], (1080, 1920)) is near
+    # just lost: a person far from the followed one is not taken ...
+    assert det._pick([far], (1080, 1920)) is None
+    # ... unless the followed person has been gone for a while
+    det.missed = 30
+    assert det._pick([far], (1080, 1920)) is far
     det.last_center = None
     assert det._pick([bystander, near], (1080, 1920)) is near  # larger person at start
 
