@@ -231,7 +231,7 @@ class PersonKeypointDetector:
         if self.with_mask and "mask" in res:
             tm0 = time.perf_counter()
             m = res["mask"]
-            A = roi.crop_to_image(m.shape[0]) if m.shape[0] != S else roi.crop_to_image(S)
+            A = roi.crop_to_image(m.shape[0])  # the mask's own side (256 for BlazePose)
             mask = cv2.warpAffine(
                 m, A, wh, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
             )
