@@ -149,10 +149,10 @@ class SyntheticCamera(_TimelineSource):
         cam = self.camera_model
         body = self.body
         pose, trans = motion(t_s, self.cfg.seed)
-        betas = np.zeros(10)
-        v = body.vertices(pose.reshape(72), betas, trans[None])[0]
-        j = body.joints(pose.reshape(72), betas, trans[None])[0]
-        kp = body.keypoints(pose.reshape(72), betas, trans[None])[0]
+        betas = np.zeros(10)                                      # the mean shape
+        v = body.vertices(pose.reshape(72), None, trans[None])[0]
+        j = body.joints(pose.reshape(72), None, trans[None])[0]
+        kp = body.keypoints(pose.reshape(72), None, trans[None])[0]
         v_cam = cam.world_to_cam(v)
         uv = cam.project_cam(v_cam)
         n_cam = vertex_normals(v_cam, body.faces)
