@@ -261,7 +261,7 @@ def test_bvh_roundtrip_joint_positions(tmp_path):
 def test_bvh_header_is_valid_after_each_flush(tmp_path):
     from mocapd.drivers.outputs.bvh import BvhWriter
 
-    w = BvhWriter(tmp_path / "x.bvh", fps=100)
+    w = BvhWriter(tmp_path / "x.bvh", fps=100, settle=2)
     for k in range(3):
         w.write(make_pose(t_ns=k))
     w.flush()  # e.g. a crash now: the file is already complete
@@ -377,3 +377,40 @@ def test_vmc_camera_frame_poses_are_turned_y_up():
         assert n1 == n2
         np.testing.assert_allclose(p1, p2, atol=1e-9)
         np.testing.assert_allclose(Rotation.from_quat(q1).as_matrix(), Rotation.from_quat(q2).as_matrix(), atol=1e-9)
+
+
+def test_bvh_skeleton_is_the_settled_shape(tmp_path):
+    """A streaming fit's first frames may have another scale: the skeleton is their median."""
+    from mocapd.drivers.outputs.bvh import BvhWriter
+
+    rng = np.random.default_rng(8)
+    w = BvhWriter(tmp_path / "s.bvh", fps=60, settle=5)
+    poses = [make_pose(random_pose_aa(rng), scale=0.8 if k < 2 else 1.0, t_ns=k) for k in range(12)]
+    for p in poses:
+        w.write(p)
+    w.close()
+    joints, _, rows = parse_bvh((tmp_path / "s.bvh").read_text())
+    assert len(rows) == 12
+    for p, row in zip(poses[2:], rows[2:], strict=True):  # exact once the shape is the settled one
+        got = bvh_fk(joints, row)
+        for j, name in enumerate(SMPL_JOINTS):
+            np.testing.assert_allclose(got[name], p.joints_m[j], atol=2e-5)
+    # a file shorter than the settling window is still written at close
+    w = BvhWriter(tmp_path / "short.bvh", fps=60)
+    w.write(poses[3])
+    w.close()
+    assert len(parse_bvh((tmp_path / "short.bvh").read_text())[2]) == 1
+
+
+def test_amass_betas_are_the_sequence_median(tmp_path):
+    from mocapd.drivers.outputs.amass import AmassWriter
+    from mocapd.fitting.types import BodyPose
+
+    w = AmassWriter(tmp_path / "b.npz", fps=30)
+    for k in range(5):
+        p = make_pose(t_ns=k)
+        w.write(BodyPose(**{**{f: getattr(p, f) for f in p.__slots__}, "betas": np.full(10, float(k in (0, 1)))}))
+    w.close()
+    z = np.load(tmp_path / "b.npz")
+    np.testing.assert_array_equal(z["betas"], np.zeros(10))
+    assert z["betas_per_frame"].shape == (5, 10) and z["betas_per_frame"][0, 0] == 1.0

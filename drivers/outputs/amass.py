@@ -1,9 +1,10 @@
 """AMASS-style npz of a pose sequence.
 
 Keys: ``poses`` (T, 72) local axis-angle (SMPL order, radians), ``trans``
-(T, 3) metres, ``betas`` (10,) (of the first pose), ``mocap_framerate``
+(T, 3) metres, ``betas`` (10,) (the median over the sequence: a streaming fit
+settles its shape over the first frames), ``mocap_framerate``
 (float, from ``fps`` or the median timestamp step), ``gender`` (str). Extra
-keys readers can ignore: ``timestamps_ns`` (T,), ``scale`` (T,) (mocapd's
+keys readers can ignore: ``betas_per_frame`` (T, 10), ``timestamps_ns`` (T,), ``scale`` (T,) (mocapd's
 global scale: posed point = scale * model point + trans; 1.0 for plain
 SMPL), ``tracking`` (T,) str. Non-finite poses are skipped. Written at close
 (atomically: a temporary file, then rename).
@@ -33,7 +34,7 @@ class AmassWriter:
         self._scale: list[float] = []
         self._t: list[int] = []
         self._tracking: list[str] = []
-        self.betas: np.ndarray | None = None
+        self._betas: list[np.ndarray] = []
         self.skipped = 0
 
     @property
@@ -50,8 +51,7 @@ class AmassWriter:
         self._scale.append(pose.scale)
         self._t.append(int(pose.timestamp_ns))
         self._tracking.append(pose.tracking)
-        if self.betas is None:
-            self.betas = np.array(pose.betas, dtype=np.float64)
+        self._betas.append(np.array(pose.betas, dtype=np.float64))
         return True
 
     def framerate(self) -> float:
@@ -68,7 +68,8 @@ class AmassWriter:
         try:
             with open(tmp, "wb") as f:
                 np.savez(f, poses=np.array(self._poses).reshape(T, 72), trans=np.array(self._trans).reshape(T, 3),
-                         betas=self.betas if self.betas is not None else np.zeros(10),
+                         betas=np.median(np.array(self._betas), axis=0) if self._betas else np.zeros(10),
+                         betas_per_frame=np.array(self._betas).reshape(T, 10),
                          mocap_framerate=np.float64(self.framerate()), gender=np.array(self.gender),
                          timestamps_ns=np.array(self._t, dtype=np.int64), scale=np.array(self._scale),
                          tracking=np.array(self._tracking, dtype=str))

@@ -2,15 +2,16 @@
 
 Hierarchy: the 24 SMPL joints under their SMPL names, ROOT ``pelvis``; the
 five leaves (feet, head, hands) end in an ``End Site`` 5 cm on along their
-bone. Offsets are the rest offsets of the first pose written (scaled, metres;
-y up as SMPL). Channels: the root has ``Xposition Yposition Zposition
+bone. Offsets are the median rest offsets of the first 30 poses (scaled,
+metres; y up as SMPL), see :class:`BvhWriter`. Channels: the root has ``Xposition Yposition Zposition
 Zrotation Xrotation Yrotation``, every other joint ``Zrotation Xrotation
 Yrotation``; a joint's local rotation is R = Rz(a) @ Rx(b) @ Ry(c) (intrinsic
 ZXY, angles in degrees, as BVH readers apply them). The root position is the
 posed pelvis position, the root OFFSET is 0.
 
-Written as it goes: the header's ``Frames:`` and ``Frame Time:`` fields are
-fixed-width and patched on every flush, so a crash leaves a readable file.
+Written as it goes (after the first 30 frames): the header's ``Frames:`` and
+``Frame Time:`` fields are fixed-width and patched on every flush, so a crash
+leaves a readable file.
 """
 
 from __future__ import annotations
@@ -92,20 +93,31 @@ def motion_line(pose_aa: np.ndarray, root_pos_m: np.ndarray) -> str:
 
 
 class BvhWriter:
-    """Streaming BVH writer; ``write(pose)``, ``flush()``, ``close()``."""
+    """Streaming BVH writer; ``write(pose)``, ``flush()``, ``close()``.
 
-    def __init__(self, path: str | Path, fps: float | None = None) -> None:
+    BVH has one skeleton per file, so bone lengths must be fixed. A streaming
+    fit settles its shape over the first frames, so the first ``settle``
+    frames are held back and the skeleton is their median rest offsets
+    (scale included); then they and every later frame are written as they
+    come. Rotations and the root trajectory are exact in every frame; if the
+    fit's scale or shape keeps changing after that, joint positions differ
+    from the fit by exactly that change.
+    """
+
+    def __init__(self, path: str | Path, fps: float | None = None, settle: int = 30) -> None:
         self.path = Path(path)
         self.fps = fps
+        self.settle = max(1, int(settle))
         self.frames = 0
         self.skipped = 0
         self._f = None
         self._t: list[int] = []
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []  # (pose_aa, joints) held until the skeleton is set
+        self._offsets: list[np.ndarray] = []
         self._frames_at = self._time_at = 0
 
-    def _start(self, pose) -> None:
-        aa, J, _ = to_yup(pose)
-        off = rest_offsets(aa, J, pose.scale) * pose.scale
+    def _start(self) -> None:
+        off = np.median(np.array(self._offsets), axis=0)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self._f = open(self.path, "w+", encoding="ascii", newline="\n")  # noqa: SIM115 - kept open
@@ -117,6 +129,9 @@ class BvhWriter:
         self._f.write(f"Frames: {0:0{_FRAMES_W}d}\n")
         self._time_at = self._f.tell() + len("Frame Time: ")
         self._f.write(f"Frame Time: {self._frame_time():12.8f}\n")
+        for aa, J in self._pending:
+            self._f.write(motion_line(aa, J[0]))
+        self._pending.clear()
 
     def _frame_time(self) -> float:
         if self.fps:
@@ -132,10 +147,14 @@ class BvhWriter:
         if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
             self.skipped += 1
             return False
-        if self._f is None:
-            self._start(pose)
         aa, J, _ = to_yup(pose)
-        self._f.write(motion_line(aa, J[0]))
+        if self._f is None:
+            self._offsets.append(rest_offsets(aa, J, pose.scale) * pose.scale)
+            self._pending.append((aa, J))
+            if len(self._pending) >= self.settle:
+                self._start()
+        else:
+            self._f.write(motion_line(aa, J[0]))
         self.frames += 1
         if len(self._t) < 1000:
             self._t.append(int(pose.timestamp_ns))
@@ -143,7 +162,7 @@ class BvhWriter:
 
     def flush(self) -> None:
         if self._f is None:
-            return
+            return  # still settling: nothing on disk yet (close() writes what there is)
         end = self._f.tell()
         self._f.seek(self._frames_at)
         self._f.write(f"{self.frames:0{_FRAMES_W}d}")
@@ -154,6 +173,8 @@ class BvhWriter:
         os.fsync(self._f.fileno())
 
     def close(self) -> None:
+        if self._f is None and self._pending:
+            self._start()
         if self._f is not None:
             self.flush()
             self._f.close()
