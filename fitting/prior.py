@@ -199,7 +199,7 @@ class PosePrior:
     over joints 1..23 (the root's global orientation is free).
     """
 
-    def __init__(self, w_limit: float = 10.0, w_rest: float = 0.002, lo=None, hi=None) -> None:
+    def __init__(self, w_limit: float = 10.0, w_rest: float = 0.02, lo=None, hi=None) -> None:
         self.w_limit = float(w_limit)
         self.w_rest = float(w_rest)
         self.joints = np.arange(1, N_JOINTS)

@@ -40,6 +40,7 @@ def _dposv(A, b):
 
 
 _NT = N_JOINTS * 3
+_EYE3 = np.eye(3)
 
 
 @dataclass
@@ -109,6 +110,8 @@ class Refiner:
         self._prior_rows = (3 * pj[:, None, None] + np.arange(3)[None, :, None]).repeat(3, 2)
         self._prior_cols = self._prior_rows.transpose(0, 2, 1)
         self._shape_cache: tuple[bytes, object] | None = None
+        self._ib = np.arange(_NT, _NT + nb)
+        self._it = np.arange(_NT)
         self._last_fk = None
         self.last_fk = None  # FKState of the state the last solve returned
         # joints no keypoint moves (their Jacobian columns are zero): kept where they start,
@@ -163,21 +166,23 @@ class Refiner:
         self._last_fk = st
         P = s * st.kp + t  # (26, 3) posed keypoints
         rs, Js = [], []
-        sel = np.nonzero(fd.conf > 0)[0]
+        sel, wq3, allk = self._prep(fd)
         if jac:
-            n = sel.size
-            # dP/dx for the selected keypoints: (n, 3, P)
-            D = np.zeros((n, 3, self.n_params))
-            D[:, :, :_NT] = s * st.J_theta[sel]
+            # weighted dP/dx of the selected keypoints for L3D, and unweighted D for L2D
+            Jt = st.J_theta if allk else st.J_theta[sel]
+            kps = st.kp if allk else st.kp[sel]
+            n = kps.shape[0]
+            D = np.empty((n, 3, self.n_params))
+            D[:, :, :_NT] = s * Jt
             if self.fit_shape:
-                D[:, :, self._sl_beta] = s * st.J_beta[sel]
-            D[:, :, self._i_s] = st.kp[sel]
-            D[:, :, self._sl_t] = np.eye(3)
+                D[:, :, self._sl_beta] = s * (st.J_beta if allk else st.J_beta[sel])
+            D[:, :, self._i_s] = kps
+            D[:, :, self._sl_t] = _EYE3
         if self.w_3d > 0 and sel.size:
-            wq = np.sqrt(self.w_3d * fd.conf[sel])
-            rs.append(((P[sel] - fd.x[sel]) * wq[:, None]).ravel())
+            Pd = P - fd.x if allk else P[sel] - fd.x[sel]
+            rs.append((Pd * wq3[:, None]).ravel())
             if jac:
-                Js.append((D * wq[:, None, None]).reshape(-1, self.n_params))
+                Js.append((D * wq3[:, None, None]).reshape(-1, self.n_params))
         if self.w_2d > 0:
             for v in fd.views:
                 vs = np.nonzero(v.conf[sel] > 0)[0]
@@ -221,14 +226,24 @@ class Refiner:
             H[self._prior_rows, self._prior_cols] += self.w_pose * pH
             g[:_NT] += self.w_pose * pg.ravel()
         if self.fit_shape and self.w_shape > 0:
-            ib = np.arange(_NT, _NT + self.nb)
+            ib = self._ib
             H[ib, ib] += self.w_shape
             g[self._sl_beta] += self.w_shape * betas
         if fd.theta_prev is not None and self.w_temporal > 0:
-            it = np.arange(_NT)
+            it = self._it
             H[it, it] += self.w_temporal
             g[:_NT] += self.w_temporal * dth
         return cost, H, g
+
+    def _prep(self, fd: FrameData):
+        """Per-frame constants (cached on the FrameData): selected keypoints, their L3D
+        residual weights, whether all 26 are used."""
+        pr = getattr(fd, "_prep_cache", None)
+        if pr is None or pr[0] != self.w_3d:
+            sel = np.nonzero(fd.conf > 0)[0]
+            pr = (self.w_3d, sel, np.sqrt(self.w_3d * fd.conf[sel]), sel.size == fd.conf.size)
+            fd._prep_cache = pr
+        return pr[1], pr[2], pr[3]
 
     def loss_grad(self, state: FitState, fd: FrameData) -> tuple[float, np.ndarray]:
         """(L, dL/dx) at ``state`` (x = pack(state)); for tests and Adam."""

@@ -182,3 +182,41 @@ def test_missing_and_nan_keypoints_are_ignored(toy, K):
     r3 = K(np.full((26, 3), np.nan), np.zeros(26))
     np.testing.assert_array_equal(r3.pose_aa, 0.0)
     assert r3.scale == 1.0 and np.isfinite(r3.trans).all()
+
+
+def _open_body():
+    from mocapd.daemon.errors import ModelError
+    from mocapd.fitting import load_body_model
+
+    try:
+        return load_body_model("open")
+    except ModelError as e:
+        pytest.skip(f"open body not built: {e}")
+
+
+@pytest.mark.parametrize("twist", [False, True])
+def test_round_trip_on_the_open_body(twist):
+    """The shipped open body: KAMA gets within a centimetre or two, the refinement drives the
+    keypoint error to ~0; twist-free limb poses come back joint for joint."""
+    from mocapd.fitting.refine import FitState, FrameData, Refiner
+
+    body = _open_body()
+    K = Kama(body)
+    ref = Refiner(body, kin=K.kin)
+    rng = np.random.default_rng(11)
+    for _ in range(2):
+        th = sample_limited_poses(1, rng, frac=0.6, twist=twist, joints=None if twist else SEEN)[0]
+        th[0] = rng.normal(size=3)
+        trans = np.array([0.0, 0.2, 3.0])
+        kp = body.keypoints(th, None, trans)[0]
+        r = K(kp, np.ones(26))
+        assert np.linalg.norm(r.kp_model - kp, axis=1).mean() < (0.025 if twist else 0.012)
+        s, _ = ref.solve_lm(
+            FitState(r.pose_aa, np.zeros(10), r.scale, r.trans), FrameData(kp, np.ones(26)), 20
+        )
+        kf = body.keypoints(s.theta, s.betas, s.trans, s.scale)[0]
+        assert np.linalg.norm(kf - kp, axis=1).mean() < 1.5e-3
+        if not twist:
+            jt = body.joints(th, None, trans)[0]
+            jf = body.joints(s.theta, s.betas, s.trans, s.scale)[0]
+            assert np.linalg.norm(jt - jf, axis=1).mean() < 0.006  # all 24 joints

@@ -129,7 +129,7 @@ def test_lm_drives_exact_keypoints_to_zero(toy):
         kpf = toy.keypoints(s.theta, s.betas, s.trans, s.scale)[0]
         e1 = np.linalg.norm(kpf - kp, axis=1).mean()
         assert info.cost < info.cost_init
-        assert e1 < 0.5e-3 < e0, (e0, e1)
+        assert e1 < 1e-3 < e0, (e0, e1)
 
 
 def test_adam_and_lm_reduce_the_loss_on_noisy_keypoints(toy):
