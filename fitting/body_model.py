@@ -144,7 +144,9 @@ class BodyModel:
             reg /= np.where(near, rs, 1.0)
         # precomputed: joints of the template and per beta
         self._J_template = self.J_regressor @ self.v_template  # (24, 3)
-        self._J_dirs = np.einsum("jv,vcb->jcb", self.J_regressor, self.shapedirs)  # (24, 3, B)
+        self._J_dirs = (self.J_regressor @ self.shapedirs.reshape(V, -1)).reshape(
+            N_JOINTS, 3, -1
+        )  # (24, 3, B)
         self.kp_pairs = self._build_pairs()
         depth = np.zeros(N_JOINTS, dtype=np.int64)
         for j in range(1, N_JOINTS):
@@ -199,8 +201,11 @@ class BodyModel:
         # p_kj = sum_i K_ki w_ij v_i
         KW = K[kp_idx] * W[:, j_idx].T  # (N, V)
         p_t = KW @ self.v_template
-        p_d = np.einsum("nv,vcb->ncb", KW, self.shapedirs)
-        p_p = None if self.posedirs is None else np.einsum("nv,vcp->ncp", KW, self.posedirs)
+        V = self.n_vertices
+        p_d = (KW @ self.shapedirs.reshape(V, -1)).reshape(-1, 3, self.n_betas)
+        p_p = None
+        if self.posedirs is not None:
+            p_p = (KW @ self.posedirs.reshape(V, -1)).reshape(-1, 3, _N_POSE_FEAT)
         scatter = np.zeros((N_KP, kp_idx.size))
         scatter[kp_idx, np.arange(kp_idx.size)] = 1.0
         return KeypointPairs(kp_idx, j_idx, C[kp_idx, j_idx], p_t, p_d, p_p, scatter)
@@ -335,7 +340,8 @@ class BodyModel:
         v = np.broadcast_to(v, (T,) + self.v_template.shape)
         if self.posedirs is not None:  # 4.
             pf = (R[:, 1:] - np.eye(3)).reshape(T, _N_POSE_FEAT)
-            v = v + np.einsum("vcp,tp->tvc", self.posedirs, pf)
+            V = self.n_vertices
+            v = v + (pf @ self.posedirs.reshape(V * 3, _N_POSE_FEAT).T).reshape(T, V, 3)
         # 6. A_j = [G_j | P_j - G_j J_j]
         Jb = np.broadcast_to(J, (T, N_JOINTS, 3))
         A = np.concatenate([G, (P - np.einsum("tjab,tjb->tja", G, Jb))[..., None]], -1)

@@ -170,11 +170,15 @@ class _RestrictedUnpickler(pickle.Unpickler):
 def _to_plain(obj):
     """Turn stubs into arrays (chumpy: its ``x``; sparse: a dense array)."""
     if isinstance(obj, _ChumpyStub):
+        # a plain chumpy.Ch pickles its __dict__, the value under "x"; an operator
+        # node (Select, transpose, ...) would need chumpy to evaluate: refused
         st = getattr(obj, "_state", {})
-        for key in ("x", "a", "r"):
-            if key in st:
-                return _to_plain(st[key])
-        raise ModelError(f"cannot read chumpy object {obj!r}: no array value in its state")
+        if "x" in st:
+            return np.asarray(_to_plain(st["x"]))
+        raise ModelError(
+            f"cannot read chumpy object {obj!r}: not a plain Ch array (convert the file to "
+            "npz with chumpy installed, or use SMPL's npz release)"
+        )
     if isinstance(obj, _SparseStub):
         st = getattr(obj, "_state", {})
         shape = st.get("_shape", st.get("shape"))

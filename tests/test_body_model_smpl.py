@@ -147,3 +147,31 @@ def test_smpl_with_other_topology_is_refused(tmp_path, smpl_arrays):
     np.savez(path, **bad)
     with pytest.raises(ModelError, match="24-joint"):
         load_body_model(path)
+
+
+def test_chumpy_operator_nodes_are_refused(tmp_path, smpl_arrays):
+    pkg, mod = _fake_chumpy()
+
+    class Select:  # a chumpy operator node: its value needs chumpy to evaluate
+        def __init__(self, a):
+            self.a = a
+
+    Select.__module__, Select.__qualname__ = "chumpy.reordering", "Select"
+    reord = types.ModuleType("chumpy.reordering")
+    reord.Select = Select
+    saved = {k: sys.modules.get(k) for k in ("chumpy", "chumpy.ch", "chumpy.reordering")}
+    sys.modules.update({"chumpy": pkg, "chumpy.ch": mod, "chumpy.reordering": reord})
+    try:
+        d = dict(smpl_arrays, shapedirs=Select(mod.Ch(smpl_arrays["shapedirs"])))
+        del d["posedirs"]
+        path = tmp_path / "op.pkl"
+        with open(path, "wb") as f:
+            pickle.dump(d, f, protocol=2)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                sys.modules.pop(k, None)
+            else:
+                sys.modules[k] = v
+    with pytest.raises(ModelError, match="not a plain Ch"):
+        load_body_model(path)
