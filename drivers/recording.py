@@ -486,6 +486,7 @@ class ScanReport:
     lost_until_ns: int | None = None
     error: str | None = None
     metadata: dict[str, dict] = field(default_factory=dict)
+    topics: Counter = field(default_factory=Counter)   # messages per topic, filtered or not
 
     @property
     def lost_bytes(self) -> int:
@@ -558,6 +559,7 @@ class _Scanner:
                         channels[r.id] = (r.topic, schemas.get(r.schema_id, ""))
                     elif isinstance(r, Message):
                         topic, schema = channels.get(r.channel_id, ("?", ""))
+                        rep.topics[topic] += 1
                         if self.topics is not None and topic not in self.topics:
                             rep.messages += 1
                             continue
@@ -721,6 +723,30 @@ def read_calibration(path: str | Path) -> dict[str, CameraModel]:
     return {}
 
 
+def recording_cameras(path: str | Path) -> list[str]:
+    """Sorted camera names (``/<camera>/image`` topics) of a recording: from the
+    summary when the file is whole (fast), else by scanning what is readable."""
+    path = Path(path)
+    topics: list[str] = []
+    try:
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        if summary is not None:
+            topics = [c.topic for c in summary.channels.values()]
+    except Exception:  # noqa: BLE001 - a cut-off file has no summary: scan it instead
+        topics = []
+    if not topics:
+        scan = iter_recording(path, topics=set())
+        for _ in scan:
+            pass
+        topics = list(scan.report.topics)
+    names = {t.strip("/").split("/")[0] for t in topics
+             if len(t.strip("/").split("/")) == 2 and t.endswith("/image")}
+    return sorted(names)
+
+
 def read_recording(path: str | Path, *, images: bool = True) -> Recording:
     """Read a whole recording (``images=False``: skip decoding frames). Tolerates a
     truncated file: replays up to the last whole chunk; see ``.report``.
@@ -768,4 +794,4 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
 
 
 __all__ = ["McapRecorder", "Recording", "RecordedMessage", "ScanReport", "SCHEMAS", "iter_recording",
-           "read_recording", "read_calibration", "image_topic", "keypoints_topic", "depth_topic", "camera_info_topic"]
+           "read_recording", "read_calibration", "recording_cameras", "image_topic", "keypoints_topic", "depth_topic", "camera_info_topic"]

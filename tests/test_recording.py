@@ -24,6 +24,7 @@ from mocapd.drivers.recording import (
     iter_recording,
     read_calibration,
     read_recording,
+    recording_cameras,
 )
 from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS, BodyPose, Keypoints2p5D, Keypoints3D
 
@@ -78,6 +79,7 @@ def test_round_trip_every_topic(tmp_path, frames):
             rec.write_pose(ps[-1], topic="/pose_refined")
     r = read_recording(path)
     assert r.complete and r.lost_bytes == 0 and r.lost_messages == 0
+    assert recording_cameras(path) == ["a"]
     assert set(r.topics) == {"/calibration", "/a/calibration", "/b/calibration", "/a/image", "/a/depth",
                              "/a/keypoints", "/a/annotations", "/keypoints3d", "/pose", "/skeleton", "/pose_refined",
                              "/pose_refined/skeleton"}
@@ -271,6 +273,7 @@ def test_killed_writer_loses_under_a_second(tmp_path):
     assert not r.complete
     got = [f.timestamp_ns for f in r.frames["k"]]
     assert got == written[: len(got)]                          # a prefix, in order, nothing invented
+    assert recording_cameras(path) == ["k"]                    # no summary: found by scanning
     lost_s = (written[-1] - got[-1]) / 1e9
     assert lost_s < 1.0, f"lost {lost_s:.2f} s of frames"
     assert r.lost_bytes >= 0 and r.report.error
