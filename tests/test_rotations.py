@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from mocapd.fitting import rotations as rt
 from scipy.spatial.transform import Rotation
+
+from mocapd.fitting import rotations as rt
 
 DTYPES = (np.float32, np.float64)
 
