@@ -152,10 +152,11 @@ class Refiner:
         return self._shape_cache[1]
 
     # ---------------------------------------------------------- evaluation
-    def evaluate(self, x: np.ndarray, fd: FrameData, betas_fixed=None, jac: bool = True):
+    def evaluate(self, x: np.ndarray, fd: FrameData, betas_fixed=None, jac: bool = True,
+                 hess: bool = True):  # fmt: skip
         """-> (cost, H (P, P), g (P,)) with cost = L, g = J^T r (= dL/dx / 2), H = J^T J.
 
-        With ``jac=False`` H and g are None."""
+        With ``jac=False`` H and g are None; with ``hess=False`` (first-order solvers) H is."""
         th = x[:_NT].reshape(N_JOINTS, 3)
         betas = x[self._sl_beta] if self.fit_shape else (
             np.zeros(self.nb) if betas_fixed is None else betas_fixed
@@ -220,19 +221,22 @@ class Refiner:
         if not jac:
             return cost, None, None
         Jd = np.concatenate(Js) if Js else np.zeros((0, self.n_params))
-        H = Jd.T @ Jd
         g = Jd.T @ r_d
         if self.w_pose > 0:
-            H[self._prior_rows, self._prior_cols] += self.w_pose * pH
             g[:_NT] += self.w_pose * pg.ravel()
         if self.fit_shape and self.w_shape > 0:
-            ib = self._ib
-            H[ib, ib] += self.w_shape
             g[self._sl_beta] += self.w_shape * betas
         if fd.theta_prev is not None and self.w_temporal > 0:
-            it = self._it
-            H[it, it] += self.w_temporal
             g[:_NT] += self.w_temporal * dth
+        if not hess:
+            return cost, None, g
+        H = Jd.T @ Jd
+        if self.w_pose > 0:
+            H[self._prior_rows, self._prior_cols] += self.w_pose * pH
+        if self.fit_shape and self.w_shape > 0:
+            H[self._ib, self._ib] += self.w_shape
+        if fd.theta_prev is not None and self.w_temporal > 0:
+            H[self._it, self._it] += self.w_temporal
         return cost, H, g
 
     def _prep(self, fd: FrameData):
@@ -296,7 +300,7 @@ class Refiner:
         c0 = None
         cost = 0.0
         for i in range(1, iters + 1):
-            cost, _, g = self.evaluate(x, fd, bf)
+            cost, _, g = self.evaluate(x, fd, bf, hess=False)
             if c0 is None:
                 c0 = cost
             g = 2.0 * g
