@@ -26,6 +26,7 @@ class FakeV4L2Device:
         self.generation = 0      # bumps on every unplug: open captures die
         self.opens = 0
         self.last = None         # (image, kernel time ms) of the newest buffer
+        self.timestamps = True   # False: CAP_PROP_POS_MSEC stays 0 (a driver without buffer times)
 
     def unplug(self):
         self.plugged = False
@@ -87,7 +88,8 @@ class FakeV4L2World:
 
             def get(self, prop):
                 if prop == cv2.CAP_PROP_POS_MSEC:
-                    return d.last[1] if (d := self._dev) is not None and d.last else 0.0
+                    d = self._dev
+                    return d.last[1] if d is not None and d.last and d.timestamps else 0.0
                 return float(self.props.get(prop, 0.0))
 
             def read(self):

@@ -123,9 +123,11 @@ def test_missing_by_id_path_names_the_path(v4l2_world):
 
 
 # ------------------------------------------------------------------ stale frames
-def test_v4l2_frozen_timestamp_counts_as_failure(v4l2_world, caplog):
+@pytest.mark.parametrize("timestamps", [True, False], ids=["frozen-kernel-time", "identical-pixels"])
+def test_v4l2_frozen_frames_count_as_failure(v4l2_world, caplog, timestamps):
     caplog.set_level(logging.INFO, logger="mocapd.cameras")
     dev = v4l2_world.add(0)
+    dev.timestamps = timestamps
     with open_camera(cfg()) as cam:
         assert len(read_frames(cam, 3)) == 3
         dev.frozen = True                      # read() keeps returning True, same buffer and time
