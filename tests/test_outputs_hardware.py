@@ -549,3 +549,22 @@ def test_can_sinks_put_the_doc_vectors_on_the_bus(request):
         assert (m[1].arbitration_id, bytes(m[1].data)) == (1, bytes.fromhex("8A 3C 7F F1 99 33 37 FF"))
     finally:
         rx.shutdown()
+
+
+def test_spy_url_hexdumps_the_wire_of_a_tty(tmp_path):
+    """pyserial's spy:// wraps a real tty (here a pseudo-terminal) and hex-dumps what is sent."""
+    import os
+
+    dump = tmp_path / "wire.txt"
+    master, slave = os.openpty()
+    try:
+        s = hw_sink("maestro", chans=[one_channel("maestro", 2, 1500.0, "us", 1000, 2000)],
+                    port=f"spy://{os.ttyname(slave)}?file={dump}")
+        s._tick(0.0)
+        assert s.connected, s.last_error
+        s.driver.close()
+        assert os.read(master, 64).endswith(bytes.fromhex("84 02 70 2E"))  # the device end got it
+    finally:
+        os.close(master)
+        os.close(slave)
+    assert "84 02 70 2e" in dump.read_text().lower()
