@@ -117,19 +117,3 @@ class Retargeter:
         """(24, 3) local axis-angle → (C,) raw commands (unclamped; NaN when the pose is)."""
         with np.errstate(invalid="ignore", over="ignore"):
             return self.offset + self.scale * self.angles(pose_aa)
-
-    def pose_for(self, commands: np.ndarray) -> np.ndarray:
-        """Inverse for tests and tools: a (24, 3) pose whose channel commands are ``commands``.
-
-        Only exact for rigs where each joint has one ``axis``/``twist`` channel
-        or one single-axis Euler channel; other channels of the same joint are
-        left at zero.
-        """
-        aa = np.zeros((24, 3))
-        ang = (np.asarray(commands, dtype=np.float64) - self.offset) / self.scale
-        for i, c in enumerate(self.channels):
-            if c.angle in ("axis", "twist"):
-                aa[self.joint_idx[i]] += ang[i] * self.axes[i]
-            elif c.angle.startswith("euler_") or c.angle.startswith("swing_"):
-                aa[self.joint_idx[i], _XYZ[c.angle[-1]]] += ang[i]
-        return aa
