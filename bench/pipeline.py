@@ -66,16 +66,21 @@ def run(views: int, seconds: float) -> dict:
     stats = pipe.stats()
     summ = pipe.metrics.summary()
     pipe.stop(5)
-    e2e = np.array([r.e2e_ms for r in results if r.e2e_ms is not None])
-    inf = np.array([_inference_ms(r) for r in results if r.e2e_ms is not None])
-    fit = np.array([r.stages_ms.get("fitting", np.nan) for r in results if r.e2e_ms is not None])
+    pub = [r for r in results if r.e2e_ms is not None]
+    e2e = np.array([r.e2e_ms for r in pub])
+    inf = np.array([_inference_ms(r) for r in pub])
+    fit = np.array([r.stages_ms.get("fitting", np.nan) for r in pub])
+    perc = np.array([r.stages_ms.get("perception", np.nan) for r in pub])
     over = e2e - inf
+    # what the daemon itself adds: waiting in the latest-value slots, fusion, filter, hand-overs
+    rest = e2e - perc - fit
     frames_in = sum(c["frames"] for c in stats["cameras"].values())
     out.update(
         live_poses_per_s=len(e2e) / wall,
         live_e2e_p50=np.percentile(e2e, 50), live_e2e_p99=np.percentile(e2e, 99),
         live_inf_p50=np.nanpercentile(inf, 50), live_fit_p50=np.nanpercentile(fit, 50),
         live_over_p50=np.nanpercentile(over, 50), live_over_p99=np.nanpercentile(over, 99),
+        live_rest_p50=np.nanpercentile(rest, 50), live_perc_p50=np.nanpercentile(perc, 50),
         live_frames_in=frames_in, live_drops=sum(stats["drops"].values()),
         perception_p50=summ.get("perception", {}).get("p50", np.nan),
     )
@@ -99,18 +104,22 @@ def main(argv=None) -> int:
 
     logging.basicConfig(level=logging.WARNING)
     rows = [run(v, a.seconds) for v in a.views]
-    print(f"pipeline benchmark: Pose2Sim demo clip (1080x1920, 60 fps), {os.cpu_count()} CPU cores")
-    hdr = ("views", "live poses/s", "e2e p50 ms", "e2e p99 ms", "inference p50", "fit p50",
-           "overhead p50", "overhead p99", "frames in", "dropped", "fast sets/s")
+    print(f"pipeline benchmark: Pose2Sim demo clip (1080x1920, 60 fps), {os.cpu_count()} CPU cores, "
+          f"load average {os.getloadavg()[0]:.1f}")
+    hdr = ("views", "live poses/s", "e2e p50 ms", "e2e p99 ms", "inference p50", "perception p50", "fit p50",
+           "beyond inference p50", "beyond inference p99", "slots+fusion+filter p50", "frames in", "dropped",
+           "fast sets/s")
     print(" | ".join(hdr))
     for r in rows:
         print(" | ".join([
             f"{r['views']}", f"{r['live_poses_per_s']:.1f}", f"{r['live_e2e_p50']:.1f}", f"{r['live_e2e_p99']:.1f}",
-            f"{r['live_inf_p50']:.1f}", f"{r['live_fit_p50']:.1f}", f"{r['live_over_p50']:.1f}",
-            f"{r['live_over_p99']:.1f}", f"{r['live_frames_in']}", f"{r['live_drops']}",
+            f"{r['live_inf_p50']:.1f}", f"{r['live_perc_p50']:.1f}", f"{r['live_fit_p50']:.1f}",
+            f"{r['live_over_p50']:.1f}", f"{r['live_over_p99']:.1f}", f"{r['live_rest_p50']:.1f}",
+            f"{r['live_frames_in']}", f"{r['live_drops']}",
             f"{r['fast_sets_per_s']:.1f}",
         ]))
-    print("overhead = end-to-end latency minus the slowest view's ONNX inference time, per pose")
+    print("beyond inference = end-to-end latency minus the slowest view's ONNX inference, per pose;")
+    print("slots+fusion+filter = e2e minus perception and fitting: waits in the latest-value slots and hand-overs")
     return 0
 
 
