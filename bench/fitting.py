@@ -257,6 +257,81 @@ def run_streaming(body, n_seq: int, T: int, seed: int, iters: int):
     return rows
 
 
+def demo_keypoints(n_frames: int):
+    """Pose2Sim demo: shipped perception in the 4 views, triangulated. Returns
+    (cams, names, uv (4, T, 26, 2), w (4, T, 26) view weights (0 = not used), X (T, 26, 3), C (T, 26))."""
+    import cv2
+
+    from mocapd.calibration.formats import import_qca
+    from mocapd.calibration.triangulate import triangulate
+    from mocapd.daemon.config import ModelConfig
+    from mocapd.daemon.datasets import pose2sim_demo
+    from mocapd.drivers.frame import Frame
+    from mocapd.fitting.perception import PersonKeypointDetector
+
+    demo = pose2sim_demo()
+    cams = import_qca(demo / "calibration" / "Calib.qca.txt")
+    names = list(cams)
+    det = PersonKeypointDetector(ModelConfig(warmup_runs=0), with_mask=False)
+    uv = np.zeros((4, n_frames, 26, 2))
+    conf = np.zeros((4, n_frames, 26))
+    for c, name in enumerate(names):
+        det.reset()
+        cap = cv2.VideoCapture(str(demo / "videos" / f"{name}.mp4"))
+        for i in range(n_frames):
+            ok, img = cap.read()
+            if not ok:
+                raise RuntimeError(f"{name}.mp4 ended at frame {i}")
+            if i == 0:
+                cams[name] = cams[name].for_image_size((img.shape[1], img.shape[0]))
+            k = det.process(Frame(name, img, i * 16_666_667, i))
+            if k is not None:
+                uv[c, i], conf[c, i] = k.uv_px, k.conf
+        cap.release()
+    w = np.where(conf > 0.3, conf, 0.0)
+    xyz, c3, used = triangulate([cams[n] for n in names], uv.reshape(4, -1, 2), w.reshape(4, -1))
+    X = xyz.reshape(n_frames, 26, 3)
+    C = np.where(np.isfinite(X).all(-1), c3.reshape(n_frames, 26), 0.0)
+    X = np.nan_to_num(X)
+    w = w * used.reshape(4, n_frames, 26)  # views the triangulation rejected do not vote in L2D
+    return cams, names, uv, w, X, C
+
+
+def fit_demo(body, cams, names, uv, w, X, C, w_2d: float):
+    """Stream-fit the demo keypoints (world frame, L2D on the 4 views when w_2d > 0).
+    -> (3D residuals m, reprojection residuals px, CPU ms per frame, last BodyPose)."""
+    f = StreamingFitter(body, FittingConfig(w_2d=w_2d))
+    e3, e2, tt = [], [], []
+    p = None
+    for i in range(X.shape[0]):
+        kp = Keypoints3D(timestamp_ns=i, xyz_m=X[i], conf=C[i], frame="world", cameras=tuple(names),
+                         uv_px=uv[:, i], uv_conf=w[:, i])  # fmt: skip
+        p, t = timed(f.fit, kp, cams)
+        tt.append(t)
+        ok = C[i] > 0
+        e3.append(np.linalg.norm(p.keypoints_m[ok] - X[i][ok], axis=1))
+        for c, n in enumerate(names):
+            okc = w[c, i] > 0
+            e2.append(np.linalg.norm(cams[n].project(p.keypoints_m[okc]) - uv[c, i][okc], axis=1))
+    return np.concatenate(e3), np.concatenate(e2), np.array(tt), p
+
+
+def run_real(body, n_frames: int) -> None:
+    cams, names, uv, w, X, C = demo_keypoints(n_frames)
+    e_tri = []
+    for i in range(n_frames):
+        for c, n in enumerate(names):
+            ok = (w[c, i] > 0) & (C[i] > 0)
+            e_tri.append(np.linalg.norm(cams[n].project(X[i][ok]) - uv[c, i][ok], axis=1))
+    print(f"\nreal input: Pose2Sim demo, {n_frames} frames, shipped perception, 4 views triangulated "
+          f"(their own reprojection median {np.median(np.concatenate(e_tri)):.1f} px)")  # fmt: skip
+    for w2 in (0.0, 1.0):
+        e3, e2, tt, p = fit_demo(body, cams, names, uv, w, X, C, w2)
+        print(f"  stream LM (w_2d={w2:g}): 3D residual median {1e3 * np.median(e3):.1f} mm, "
+              f"reprojection median {np.median(e2):.1f} px, p50 {np.median(tt):.2f} ms, "
+              f"scale {p.scale:.3f}")  # fmt: skip
+
+
 def print_table(rows):
     hdr = f"| {'keypoints':<22} | {'method':<26} | MPJPE-24 | MPJPE-det |   KP |   PA |  MPVE |  ANG° | p50 ms | p99 ms |"
     print(hdr)
@@ -274,6 +349,8 @@ def main(argv=None) -> int:
     ap.add_argument("--iters", type=int, default=None, help="LM iterations (default: config's)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-stream", action="store_true")
+    ap.add_argument("--real", type=int, default=0, metavar="N",
+                    help="also fit N frames of the Pose2Sim demo (perception + triangulation)")  # fmt: skip
     a = ap.parse_args(argv)
     body = load_body(a.body)
     iters = a.iters if a.iters is not None else FittingConfig().iters
@@ -301,6 +378,8 @@ def main(argv=None) -> int:
     print(f"KAMA+LM{iters} p50 {l20[3]:.2f} ms (target <= 1 ms); SMPLify-style baseline p50 {b20[3]:.2f} ms "
           f"-> {b20[3] / l20[3]:.0f}x faster (target >= 30x) at MPJPE-24 {l20[2]['mpjpe']:.1f} vs "
           f"{b20[2]['mpjpe']:.1f} mm; exact KAMA alone KP {k0[2]['kp']:.1f} mm")  # fmt: skip
+    if a.real:
+        run_real(body, a.real)
     return 0
 
 
