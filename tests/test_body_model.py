@@ -168,3 +168,16 @@ def test_load_errors(tmp_path):
     np.savez(obj, kind=np.array([{"a": 1}], dtype=object))
     with pytest.raises(ModelError, match="pickled"):
         load_body_model(obj)
+
+
+def test_global_transforms_reproduce_skinning(toy):
+    """vertex = sum_j w_j (R_j s (v - J_j) + T_j) with the returned world transforms."""
+    poses, betas = _rand(6, T=2)
+    s, t = np.array([1.2, 0.8]), np.array([[0.5, 0.0, 2.0], [0.0, 1.0, 0.0]])
+    M = toy.global_transforms(poses, betas, t, s)
+    Jr = toy.rest_joints(betas)
+    v = toy.shaped_vertices(betas)
+    local = s[:, None, None, None] * (v[None, :, None, :] - Jr[None, None])  # (T, V, 24, 3)
+    per_joint = np.einsum("tjab,tvjb->tvja", M[..., :3, :3], local) + M[:, None, :, :3, 3]
+    ref = np.einsum("vj,tvja->tva", toy.weights, per_joint)
+    np.testing.assert_allclose(toy.vertices(poses, betas, t, s), ref, atol=1e-12)
