@@ -449,7 +449,21 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
             problems.append((file, _line_for(loc, lines), dotted, _describe(err)))
         raise ConfigError(f"{file}: {len(problems)} problem(s) in config", problems) from None
     _check_cross(cfg, file, text)
-    return cfg.model_copy(update={"source": file})
+    cfg = cfg.model_copy(update={"source": file})
+    return cfg.model_copy(update={"cameras": _resolve_camera_paths(cfg)})
+
+
+def _resolve_camera_paths(cfg: Config) -> list[CameraConfig]:
+    """Camera files (video, image folder, MCAP, synthetic body file) relative to the
+    config file's folder, like every other path in a config."""
+    if not cfg.source or not Path(cfg.source).is_file():
+        return cfg.cameras
+    out = []
+    for c in cfg.cameras:
+        if c.path and not (c.kind == "synthetic" and c.path in ("open", "toy")):
+            c = c.model_copy(update={"path": str(cfg.resolve_path(c.path))})
+        out.append(c)
+    return out
 
 
 def _check_cross(cfg: Config, file: str, text: str | None) -> None:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -86,3 +87,21 @@ def test_unknown_camera_is_a_clear_error(tmp_path, capsys):
     cfg = write_config(tmp_path)
     assert cli_main(["record", "-c", str(cfg), "-o", str(tmp_path / "y.mcap"), "--camera", "nope"]) == 2
     assert "no cameras to record" in capsys.readouterr().err
+
+
+def test_relative_camera_paths_resolve_against_the_config(tmp_path, monkeypatch):
+    from mocapd.daemon.config import load_config
+
+    sub = tmp_path / "cfg"
+    sub.mkdir()
+    take = tmp_path / "take.mcap"
+    assert cli_main(["record", "-c", str(write_config(tmp_path)), "-o", str(take), "--frames", "3"]) == 0
+    (sub / "replay.toml").write_text(
+        '[[cameras]]\nname = "left"\nkind = "mcap"\npath = "../take.mcap"\nrealtime = false\n'
+        '[[cameras]]\nname = "s"\nkind = "synthetic"\npath = "toy"\n')
+    monkeypatch.chdir("/")
+    cfg = load_config(sub / "replay.toml")
+    assert Path(cfg.cameras[0].path).resolve() == take.resolve() and cfg.cameras[1].path == "toy"
+    out = tmp_path / "again.mcap"
+    assert cli_main(["record", "-c", str(sub / "replay.toml"), "-o", str(out), "--camera", "left"]) == 0
+    assert len(read_recording(out).frames["left"]) == 3
