@@ -354,8 +354,15 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     body = load_body(a.body)
     iters = a.iters if a.iters is not None else FittingConfig().iters
+    R = np.eye(3)
+    t0 = time.thread_time()
+    for _ in range(20000):
+        R @ R
+    ref_us = (time.thread_time() - t0) / 20000 * 1e6
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"# body {body.name!r} (V={body.n_vertices}); {a.frames} frames per condition; "
-          f"LM iters {iters}; 1 thread; CPU time per frame")  # fmt: skip
+          f"LM iters {iters}; 1 thread; CPU time per frame; machine: {os.cpu_count()} cpus, "
+          f"load {load:.1f}, a 3x3 numpy matmul takes {ref_us:.2f} us here")  # fmt: skip
     rows = run(body, a.frames, a.seed, iters)
     if not a.no_stream:
         rows += run_streaming(body, 3, 40, a.seed, iters)

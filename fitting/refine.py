@@ -125,6 +125,7 @@ class Refiner:
         for j in self.frozen_joints:
             free[3 * j : 3 * j + 3] = False
         self.free = np.nonzero(free)[0]
+        self._any_frozen = not bool(free.all())
         self._free_mask = free
 
     # ------------------------------------------------------------- packing
@@ -266,14 +267,17 @@ class Refiner:
         fr = self.free
         dI = np.arange(fr.size)
         for _ in range(iters):
-            A = H[np.ix_(fr, fr)]
+            A = H[np.ix_(fr, fr)] if self._any_frozen else H.copy()
             A[dI, dI] += lam * A[dI, dI] + 1e-9
-            dx, info = _dposv(A, -g[fr])
+            dx, info = _dposv(A, -g[fr] if self._any_frozen else -g)
             if info != 0:
                 lam *= 10.0
                 continue
-            xn = x.copy()
-            xn[fr] += dx
+            if self._any_frozen:
+                xn = x.copy()
+                xn[fr] += dx
+            else:
+                xn = x + dx
             xn[self._i_s] = max(xn[self._i_s], 1e-3)
             cn, Hn, gn = self.evaluate(xn, fd, bf)
             if cn < cost:
