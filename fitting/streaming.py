@@ -39,9 +39,14 @@ REINIT_RMS_M = 0.06
 SHAPE_FRAMES = 30
 
 
-def views_for(kp: Keypoints3D, cameras: dict | None) -> list[View]:
+def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03) -> list[View]:
     """The L2D views of a frame: each camera of ``kp.cameras`` with a CameraModel in
-    ``cameras``; observed pixels undistorted; extrinsics from ``kp.frame`` to the camera."""
+    ``cameras``; observed pixels undistorted; extrinsics from ``kp.frame`` to the camera.
+
+    A 2D keypoint farther than ``gate_frac`` x the image's long side (50 px when the
+    camera has no image size) from the projection of its own 3D keypoint is not used:
+    views that the triangulation outvoted (a left/right swap, a wrong person) must not
+    pull the fit."""
     if not cameras or kp.uv_px is None or not kp.cameras:
         return []
     if kp.frame == "world":
@@ -51,6 +56,7 @@ def views_for(kp: Keypoints3D, cameras: dict | None) -> list[View]:
         R0, t0 = c0.R, c0.t  # world -> frame camera
     else:
         return []
+    have3d = kp.conf > 0
     views = []
     for i, name in enumerate(kp.cameras):
         cam = cameras.get(name)
@@ -59,10 +65,16 @@ def views_for(kp: Keypoints3D, cameras: dict | None) -> list[View]:
         conf = np.where(np.isfinite(kp.uv_px[i]).all(-1), kp.uv_conf[i], 0.0)
         uv = np.where(np.isfinite(kp.uv_px[i]), kp.uv_px[i], 0.0)
         n = cam.undistort_points(uv)  # normalised (x/z, y/z)
-        uv_u = np.concatenate([n, np.ones((n.shape[0], 1))], -1) @ cam.K.T
+        uv_u = (np.concatenate([n, np.ones((n.shape[0], 1))], -1) @ cam.K.T)[:, :2]
         R = cam.R @ R0.T  # frame -> camera
         t = cam.t - R @ t0
-        views.append(View(cam.K, R, t, uv_u[:, :2], conf))
+        h = (kp.xyz_m @ R.T + t) @ cam.K.T
+        z = np.where(h[:, 2] > 1e-6, h[:, 2], np.inf)
+        d = np.linalg.norm(h[:, :2] / z[:, None] - uv_u, axis=1)
+        side = max(cam.size_wh)
+        gate = gate_frac * side if side > 64 else 50.0
+        conf = np.where(have3d & ~(d <= gate), 0.0, conf)
+        views.append(View(cam.K, R, t, uv_u, conf))
     return views
 
 

@@ -135,3 +135,19 @@ def test_shape_is_estimated_then_fixed(toy, monkeypatch):
         np.testing.assert_array_equal(s, shapes[4])  # fixed at the median after 4 frames
     f.reset()
     assert f.fit(Keypoints3D(timestamp_ns=9, xyz_m=xyz, conf=np.ones(26))).tracking == "tracking"
+
+
+def test_views_gate_2d_outliers(toy):
+    """A 2D keypoint far from its own 3D keypoint's projection (the view the triangulation
+    outvoted) gets no weight; the others keep theirs."""
+    th, trans = _motion(1, seed=5)
+    xyz = toy.keypoints(th[0], None, trans[0])[0]
+    cam = CameraModel("c0", K=[[800, 0, 640], [0, 800, 360], [0, 0, 1]], dist=np.zeros(5),
+                      size_wh=(1280, 720), R=np.eye(3), t=[0, -0.9, 0])  # fmt: skip
+    uv = cam.project(xyz)
+    uv[9] += [120.0, 0.0]  # 9% of the image width off
+    uv[10] += [10.0, 0.0]  # within the gate
+    kp = Keypoints3D(timestamp_ns=0, xyz_m=xyz, conf=np.ones(26), frame="world",
+                     cameras=("c0",), uv_px=uv[None], uv_conf=np.ones((1, 26)))  # fmt: skip
+    (v,) = views_for(kp, {"c0": cam})
+    assert v.conf[9] == 0.0 and v.conf[10] == 1.0 and v.conf.sum() == 25.0
