@@ -563,7 +563,10 @@ def test_spy_url_hexdumps_the_wire_of_a_tty(tmp_path):
         s._tick(0.0)
         assert s.connected, s.last_error
         s.driver.close()
-        assert os.read(master, 64).endswith(bytes.fromhex("84 02 70 2E"))  # the device end got it
+        got, end = b"", time.monotonic() + 2.0
+        while len(got) < 8 and time.monotonic() < end:  # Set Speed, then the target (a pty may split them)
+            got += os.read(master, 64)
+        assert got == bytes.fromhex("87 02 01 00 84 02 70 2E")  # the device end got it
     finally:
         os.close(master)
         os.close(slave)
