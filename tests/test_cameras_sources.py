@@ -127,7 +127,9 @@ def test_synthetic_ground_truth_is_consistent():
     assert np.allclose(cm.project(gt["keypoints_world"]), gt["keypoints_uv"])
     assert np.allclose(cm.world_to_cam(gt["keypoints_world"]), gt["keypoints_cam"])
     pose, trans = motion(gt["t_s"], 0)
-    assert np.array_equal(pose, gt["pose_aa"]) and np.array_equal(trans, gt["trans_m"])
+    lift = gt["trans_m"] - trans                               # soles put on the floor
+    assert np.array_equal(pose, gt["pose_aa"]) and lift[0] == 0 and lift[2] == 0
+    assert gt["keypoints_world"][[20, 21, 24, 25], 1].min() == pytest.approx(0.0, abs=0.12)   # toes, heels
     assert gt["t_s"] == pytest.approx(3 / 30)
     mask = gt["mask"]
     assert 200 < mask.sum() < 0.5 * mask.size
@@ -142,7 +144,8 @@ def test_synthetic_ground_truth_is_consistent():
     surf = f.depth_m[uv[:, 1], uv[:, 0]]
     zk = gt["keypoints_cam"][sel, 2]
     hit = surf > 0
-    assert hit.mean() > 0.7 and np.all(np.abs(surf[hit] - zk[hit]) < 0.16)
+    # (a joint at the silhouette may hit a farther part at its pixel: most, not all)
+    assert hit.mean() > 0.7 and np.mean(np.abs(surf[hit] - zk[hit]) < 0.16) >= 0.8
 
 
 def test_synthetic_occlusion_left_and_right():
@@ -177,9 +180,18 @@ def test_synthetic_moves():
 
 def test_synthetic_default_body_renders():
     # "open" when the shipped open body is built, else the toy body (with a warning)
-    with open_camera(syn(path=None)) as cam:
+    from mocapd.fitting.body_model import OPEN_BODY_PATH
+
+    with open_camera(syn(path=None, width=320, height=240, distance_m=2.5)) as cam:
         f = cam.read(5.0)
-    assert f is not None and f.meta["gt"]["mask"].sum() > 100
+    gt = f.meta["gt"]
+    assert f is not None and gt["mask"].sum() > 1000
+    assert gt["body"] == ("open" if OPEN_BODY_PATH.exists() else "toy")
+    assert gt["keypoints_world"][[20, 21, 24, 25], 1].min() == pytest.approx(0.0, abs=0.12)   # on the floor
+    assert gt["keypoints_visible"].sum() >= 15
+    # the body is really in the picture where its keypoints say
+    uv = np.round(gt["keypoints_uv"][5:17]).astype(int)
+    assert gt["mask"][uv[:, 1], uv[:, 0]].mean() > 0.6
 
 
 def test_fake_depthai_has_the_real_v3_shape():

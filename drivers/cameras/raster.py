@@ -16,11 +16,11 @@ NEAR_M = 0.05
 def vertex_normals(verts: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3) unit normals: area-weighted mean of the adjacent face normals."""
     v = np.asarray(verts, np.float64)
-    fn = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    f = np.asarray(faces, np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    idx = f.ravel()                                   # each face's normal to its 3 vertices
+    n = np.stack([np.bincount(idx, np.repeat(fn[:, c], 3), minlength=len(v)) for c in range(3)], 1)
+    return n / np.maximum(np.sqrt((n * n).sum(1, keepdims=True)), 1e-12)
 
 
 def winding_sign(verts: np.ndarray, faces: np.ndarray, max_open: float = 0.005) -> int:
@@ -66,15 +66,16 @@ def rasterize(uv_px: np.ndarray, z_m: np.ndarray, faces: np.ndarray, colors: np.
     p = uv[faces]                                                   # (F, 3, 2)
     px_, py_ = p[..., 0], p[..., 1]
     area = (px_[:, 1] - px_[:, 0]) * (py_[:, 2] - py_[:, 0]) - (py_[:, 1] - py_[:, 0]) * (px_[:, 2] - px_[:, 0])
-    keep = (zf > NEAR_M).all(1) & (np.abs(area) > 1e-9)
-    keep &= (px_.max(1) >= 0) & (px_.min(1) <= W - 1) & (py_.max(1) >= 0) & (py_.min(1) <= H - 1)
+    lo, hi = p.min(1), p.max(1)                                     # (F, 2) bounding boxes
+    keep = (zf.min(1) > NEAR_M) & (np.abs(area) > 1e-9)
+    keep &= (hi[:, 0] >= 0) & (lo[:, 0] <= W - 1) & (hi[:, 1] >= 0) & (lo[:, 1] <= H - 1)
     if cull:
         keep &= np.sign(area) == np.sign(cull)
     ids = np.nonzero(keep)[0]
-    x0 = np.ceil(px_[ids].min(1)).clip(0, W - 1).astype(np.int64)     # pixel centres inside the box
-    x1 = np.floor(px_[ids].max(1)).clip(0, W - 1).astype(np.int64)
-    y0 = np.ceil(py_[ids].min(1)).clip(0, H - 1).astype(np.int64)
-    y1 = np.floor(py_[ids].max(1)).clip(0, H - 1).astype(np.int64)
+    x0 = np.ceil(lo[ids, 0]).clip(0, W - 1).astype(np.int64)          # pixel centres inside the box
+    x1 = np.floor(hi[ids, 0]).clip(0, W - 1).astype(np.int64)
+    y0 = np.ceil(lo[ids, 1]).clip(0, H - 1).astype(np.int64)
+    y1 = np.floor(hi[ids, 1]).clip(0, H - 1).astype(np.int64)
     bw = x1 - x0 + 1
     bh = y1 - y0 + 1
     ok = (bw > 0) & (bh > 0)

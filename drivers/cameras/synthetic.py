@@ -1,8 +1,8 @@
 """A synthetic camera that renders a body model in motion (``kind = "synthetic"``).
 
 The body (``path``: ``"open"`` = the shipped open body, ``"toy"`` = the
-procedural toy body, or a body-model file) walks in place, swings its arms and
-turns slowly; the motion is a smooth function of time and ``seed``. Each frame
+procedural toy body, or a body-model file) stands with its soles on the floor
+(y = 0), walks in place, swings its arms and turns slowly; the motion is a smooth function of time and ``seed``. Each frame
 is rendered with the numpy rasterizer (z-buffer, per-vertex colour: a colour
 per body part with head-light shading) and carries exact ground truth in
 ``Frame.meta["gt"]``:
@@ -125,6 +125,7 @@ class SyntheticCamera(_TimelineSource):
         self._index = 0
         self._colors = None
         self._cull = 0
+        self._lift = np.zeros(3)
 
     def _default_model(self):
         from mocapd.calibration.camera import CameraModel
@@ -134,10 +135,16 @@ class SyntheticCamera(_TimelineSource):
         eye = np.array([c.distance_m * np.sin(a), 1.0, c.distance_m * np.cos(a)])
         return CameraModel.from_fov(self.name, (c.width, c.height), c.hfov_deg).look_at(eye, [0.0, 0.9, 0.0])
 
+    def _ground_offset(self) -> np.ndarray:
+        """Lift that puts the rest body's soles on the floor (y = 0), whatever the
+        model's own origin (the toy stands on y = 0, the open body on its pelvis)."""
+        return np.array([0.0, -float(np.asarray(self.body.v_template)[:, 1].min()), 0.0])
+
     def _open_internal(self) -> None:
         if self.body is None:
             self.body = self._body_arg if self._body_arg is not None else load_body(self.cfg.path)
             self._cull = winding_sign(self.body.v_template, self.body.faces)
+            self._lift = self._ground_offset()
             part = np.asarray(self.body.weights).argmax(1)
             self._colors = PART_COLORS[part % len(PART_COLORS)]
         if self._given_model is None and self._device_model is None:
@@ -149,6 +156,7 @@ class SyntheticCamera(_TimelineSource):
         cam = self.camera_model
         body = self.body
         pose, trans = motion(t_s, self.cfg.seed)
+        trans = trans + self._lift
         betas = np.zeros(10)                                      # the mean shape
         v = body.vertices(pose.reshape(72), None, trans[None])[0]
         j = body.joints(pose.reshape(72), None, trans[None])[0]
