@@ -554,6 +554,7 @@ def test_can_sinks_put_the_doc_vectors_on_the_bus(request):
 def test_spy_url_hexdumps_the_wire_of_a_tty(tmp_path):
     """pyserial's spy:// wraps a real tty (here a pseudo-terminal) and hex-dumps what is sent."""
     import os
+    import select
 
     dump = tmp_path / "wire.txt"
     master, slave = os.openpty()
@@ -565,7 +566,8 @@ def test_spy_url_hexdumps_the_wire_of_a_tty(tmp_path):
         s.driver.close()
         got, end = b"", time.monotonic() + 2.0
         while len(got) < 8 and time.monotonic() < end:  # Set Speed, then the target (a pty may split them)
-            got += os.read(master, 64)
+            if select.select([master], [], [], 0.1)[0]:
+                got += os.read(master, 64)
         assert got == bytes.fromhex("87 02 01 00 84 02 70 2E")  # the device end got it
     finally:
         os.close(master)
