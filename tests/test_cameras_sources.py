@@ -224,3 +224,31 @@ def test_fake_depthai_has_the_real_v3_shape():
         for m in methods:
             assert hasattr(cls, m), f"depthai {cls.__name__} has no {m}"
     assert hasattr(dai.node.StereoDepth, "depth") and hasattr(dai.ImgFrame.Type, "BGR888i")
+
+
+def test_shipped_keypoint_model_sees_the_synthetic_body():
+    """The rendering is realistic enough for the shipped BlazePose model: the person is
+    found in every frame and its body keypoints land within a few pixels of the truth."""
+    from mocapd.fitting.body_model import OPEN_BODY_PATH
+
+    if not OPEN_BODY_PATH.exists():
+        pytest.skip("open body model not built")
+    perception = pytest.importorskip("mocapd.fitting.perception")
+    from mocapd.daemon.config import ModelConfig
+
+    det = perception.PersonKeypointDetector(ModelConfig())
+    errs, found = [], 0
+    with open_camera(syn(path="open", width=640, height=480, orbit_deg=20, distance_m=3.0)) as cam:
+        for _ in range(8):
+            f = cam.read(5.0)
+            kp = det.process(f)
+            if kp is None:
+                continue
+            found += 1
+            gt = f.meta["gt"]
+            m = (kp.conf > 0.5) & gt["keypoints_visible"]
+            m[17:] = False                                       # COCO-17 body points
+            errs.append(np.linalg.norm(kp.uv_px[m] - gt["keypoints_uv"][m], axis=1))
+    e = np.concatenate(errs)
+    assert found == 8 and len(e) > 50
+    assert np.median(e) < 8.0                                  # ~290 px tall body; measured ~3 px
