@@ -158,24 +158,48 @@ def test_websocket_slow_client_does_not_hold_others():
     from websockets.sync.client import connect
 
     s = ws_sink(queue=64)
-    slow = socket.create_connection(("127.0.0.1", s.port))
-    slow.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    slow = socket.socket()
+    slow.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # before connect: a small window
+    slow.connect(("127.0.0.1", s.port))
     slow.sendall(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
                  b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+    got: list[int] = []
+    stop = threading.Event()
     try:
         with connect(f"ws://127.0.0.1:{s.port}/", max_size=None) as fast:
             fast.recv(timeout=2)
             assert wait_for(lambda: s.stats()["clients"] == 2)
+
+            def reader():
+                while not stop.is_set():
+                    try:
+                        got.append(json.loads(fast.recv(timeout=0.2))["seq"])
+                    except TimeoutError:
+                        continue
+
+            th = threading.Thread(target=reader, daemon=True)
+            th.start()
             aa = np.zeros((24, 3))
-            last_seq, n = -1, 600
-            for i in range(n):  # the slow client never reads
+            i = 0
+            end = time.monotonic() + 15
+            # publish until the slow client (which never reads) has been skipped for a while
+            while time.monotonic() < end:
                 s.submit(make_pose(aa, seq=i))
+                i += 1
                 time.sleep(0.001)
-            end = time.monotonic() + 5
-            while last_seq < n - 1 and time.monotonic() < end:
-                last_seq = json.loads(fast.recv(timeout=2))["seq"]
-            assert last_seq == n - 1  # the fast client got the newest pose
+                pc = s.stats()["per_client"]
+                if i % 50 == 0 and max(c["skipped"] for c in pc) > 200:
+                    break
+            last = i - 1
+            assert wait_for(lambda: got and got[-1] == last, 5.0)  # the fast client got the newest pose
+            stop.set()
+            th.join(2)
+            pc = sorted(s.stats()["per_client"], key=lambda c: c["sent"])
+            slow_c, fast_c = pc
+            assert slow_c["skipped"] > 200 and fast_c["sent"] > slow_c["sent"] + 100
+            assert slow_c["sent"] < 200  # small buffers: the stalled client is not fed a backlog
     finally:
+        stop.set()
         slow.close()
         s.stop(1.0)
     assert s.stats()["client_skips"] > 0

@@ -7,6 +7,9 @@ others get HTTP 401.
 Each client has a single latest-value slot: a pose replaces any pose that
 client has not been sent yet (counted in ``stats()["client_skips"]``), so a
 slow client only ever misses poses; it never delays the others or the sink.
+Each connection's kernel send buffer is kept small (64 KiB) and the library's
+write buffer at 32 KiB, so a stalled client is never fed a backlog of stale
+poses: once it reads again it gets the newest one.
 
 Messages (text frames, JSON; schema ``mocapd.pose/1``; documented in
 docs/architecture.md):
@@ -27,6 +30,7 @@ import hmac
 import json
 import logging
 import math
+import socket
 import threading
 from http import HTTPStatus
 from urllib.parse import parse_qs, urlsplit
@@ -40,6 +44,7 @@ from mocapd.fitting.types import HALPE_26, SMPL_JOINTS, SMPL_PARENTS
 log = logging.getLogger(__name__)
 DEFAULT_PORT = 8479
 SCHEMA = "mocapd.pose/1"
+SEND_BUFFER = 64 * 1024  # per-client kernel send buffer (about 25 pose messages)
 
 
 def _num(x: float, nd: int = 6):
@@ -117,7 +122,7 @@ class WebSocketSink(EventSink):
         self._stopped = asyncio.get_running_loop().create_future()
         try:
             async with serve(self._handler, self.host, self.port, process_request=process_request,
-                             max_queue=4, write_limit=2**16) as server:
+                             max_queue=4, write_limit=2**15) as server:
                 self.port = server.sockets[0].getsockname()[1]
                 ready.set()
                 await self._stopped
@@ -126,6 +131,14 @@ class WebSocketSink(EventSink):
             ready.set()
 
     async def _handler(self, ws) -> None:
+        # A small kernel send buffer: a stalled client then stops taking data after a few poses
+        # and its slot starts skipping, instead of the kernel queueing seconds of stale poses.
+        try:
+            sock = ws.transport.get_extra_info("socket")
+            if sock is not None:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
+        except (AttributeError, OSError):
+            pass
         c = _Client()
         self._clients.add(c)
         self.connections += 1
@@ -210,5 +223,7 @@ class WebSocketSink(EventSink):
         return False
 
     def stats(self) -> dict:
-        return {**super().stats(), "clients": len(self._clients), "connections": self.connections,
+        per_client = [{"sent": c.sent, "skipped": c.skipped} for c in list(self._clients)]
+        return {**super().stats(), "clients": len(per_client), "per_client": per_client,
+                "connections": self.connections,
                 "client_skips": self.client_skips, "rejected": self.rejected, "port": self.port}
