@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import queue
 import threading
 import time
 from collections.abc import Callable
@@ -364,7 +365,8 @@ class _CameraWorker:
         self.name = cfg.name
         self.model = model
         self.src = None
-        self.box: Mailbox = Mailbox(f"perception:{cfg.name}", lossless=pipe.lossless)
+        # the coordinator hands this camera one frame of each set it perceives
+        self.job: Mailbox = Mailbox(f"perception:{cfg.name}", lossless=True)
         self.frames = 0
         self.failures = 0
         self.reconnects = 0
@@ -372,13 +374,17 @@ class _CameraWorker:
         self.ended = False
         self.last_frame_mono = 0.0
         self.last_ts: int | None = None
-        self.pending_ts: int | None = None  # frame waiting in the perception slot
-        self.inflight_ts: int | None = None  # frame in perception
         self.detector = None
         self._threads: list[threading.Thread] = []
 
-    def start(self) -> None:
+    def prepare(self) -> None:
+        """Load this camera's detector (slow: done for every camera before any source starts,
+        so file sources replayed in real time start in step)."""
         self.detector = self.pipe.comp.make_detector(self.pipe.cfg.model)
+
+    def start(self) -> None:
+        if self.detector is None:
+            self.prepare()
         for target, nm in ((self._source, "source"), (self._perceive, "perception")):
             t = threading.Thread(target=target, name=f"{nm}:{self.name}", daemon=True)
             t.start()
@@ -450,9 +456,9 @@ class _CameraWorker:
                 self.last_frame_mono = time.monotonic()
                 p._frame_arrived()
                 live = abs(now - f.timestamp_ns) < 5_000_000_000
-                self.pending_ts = f.timestamp_ns
+                p._skew_gate(self.name, f.timestamp_ns)
                 try:
-                    self.box.put((f, Trace(f.timestamp_ns, now, live)))
+                    p._sync_box.put(self.name, (f, Trace(f.timestamp_ns, now, live)))
                 except Closed:
                     break
                 p._dispatch.offer(f"frame:{self.name}", f)
@@ -461,25 +467,27 @@ class _CameraWorker:
         finally:
             self._close_src()
             self.up = False
-            self.box.close()
+            p._skew_done(self.name)
+            try:  # tells the sync stage this camera has no more frames
+                p._sync_box.put(self.name, _EOS)
+            except Closed:
+                pass
+            p._source_done(self.name)
 
-    # -- perception -----------------------------------------------------
+    # -- perception (fed by the coordinator, one frame of a set at a time) --
     def _perceive(self) -> None:
         p = self.pipe
         min_conf = p.cfg.model.min_keypoint_conf
         while True:
-            item = self.box.get(_POLL_S)
+            item = self.job.get(_POLL_S)
             if item is None:
-                if self.box.drained:
+                if self.job.drained:
                     break
                 continue
-            if p._abort.is_set():
-                continue
             f, trace = item
-            self.inflight_ts = f.timestamp_ns
-            if self.pending_ts == f.timestamp_ns:
-                self.pending_ts = None
-            p._skew_gate(self.name, f.timestamp_ns)
+            if p._abort.is_set():
+                p._perc_results.put((self.name, _View(f, None, trace)))
+                continue
             trace.pick_ns = time.monotonic_ns()
             t0 = time.perf_counter()
             try:
@@ -495,18 +503,7 @@ class _CameraWorker:
                 p._dispatch.offer(f"kp:{self.name}", (self.name, kp))
                 if p._recorder is not None:
                     p._recorder.put("write_keypoints", kp)
-            try:
-                p._fusion_box.put(self.name, _View(f, kp, trace))
-            except Closed:
-                break
-            finally:
-                self.inflight_ts = None
-        p._skew_done(self.name)
-        try:  # tells fusion this camera has no more views (after its last one was taken)
-            p._fusion_box.put(self.name, _EOS)
-        except Closed:
-            pass
-        p._perception_done(self.name)
+            p._perc_results.put((self.name, _View(f, kp, trace)))
 
     def stats(self) -> dict:
         failures, reconnects = self.failures, self.reconnects
@@ -517,7 +514,11 @@ class _CameraWorker:
             self._driver = (int(src_stats.get("failures", 0)), int(src_stats.get("reconnects", 0)))
         df, dr = getattr(self, "_driver", (0, 0))
         return {"frames": self.frames, "failures": failures + df, "reconnects": reconnects + dr,
-                "up": self.up, "ended": self.ended, "drops": self.box.drops}
+                "up": self.up, "ended": self.ended, "drops": self.pipe._sync_box.drops.get(self.name, 0)}
+
+    @property
+    def alive(self) -> bool:
+        return any(t.is_alive() for t in self._threads)
 
     def join(self, timeout: float) -> None:
         end = time.monotonic() + timeout
@@ -568,12 +569,15 @@ class Pipeline:
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
         self.workers = {c.name: _CameraWorker(self, c, self.calibration.get(c.name)) for c in cfg.cameras}
-        self._perc_alive = set(self.workers)
-        self._fusion_box: KeyedMailbox = KeyedMailbox("fusion", lossless=lossless)
+        self._src_alive = set(self.workers)
+        self._sync_box: KeyedMailbox = KeyedMailbox("sync", lossless=lossless)  # one slot per camera
+        self._set_box: Mailbox = Mailbox("sets", lossless=lossless)  # frame sets waiting for perception
+        self._perc_results: queue.Queue = queue.Queue()  # the cameras' perception answers, per set
+        self._fusion_box: Mailbox = Mailbox("fusion", lossless=lossless)
         self._skew_cv = threading.Condition()
         self._skew_latest: dict[str, int] = {}
         self._skew_finished: set[str] = set()
-        self._progress: int | None = None
+        self._arrival: dict[str, float] = {}
         self._fit_box: Mailbox = Mailbox("fit", lossless=lossless)
         self._threads: list[threading.Thread] = []
         self.fitter = None
@@ -645,7 +649,8 @@ class Pipeline:
         if len(self.workers) > 1 and self.comp.make_grouper is not None:
             args = (list(self.workers), c.rig.sync_tolerance_ms, c.rig.max_set_wait_ms)
             try:  # lossless: nothing may fall out of the grouper (the skew gate bounds it)
-                self._grouper = self.comp.make_grouper(*args, max_pending=100_000) if self.lossless else None
+                self._grouper = self.comp.make_grouper(
+                    *args, max_pending=100_000 if self.lossless else 32) if self.data_time else None
             except TypeError:
                 self._grouper = None
             if self._grouper is None:
@@ -658,8 +663,11 @@ class Pipeline:
             self._start_recorder()
         self._dispatch.start()
         for w in self.workers.values():
+            w.prepare()
+        for w in self.workers.values():
             w.start()
-        for target, name in ((self._fusion, "fusion"), (self._fit, "fit")):
+        for target, name in ((self._sync, "sync"), (self._perceive_sets, "perception"), (self._fusion, "fusion"),
+                             (self._fit, "fit")):
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
@@ -701,9 +709,9 @@ class Pipeline:
         with self._lock:
             return self._last_frame_mono > 0 and time.monotonic() - self._last_frame_mono < within_s
 
-    # lossless multi-view: a camera may not run further ahead of the others
-    # than this (its frames would pile up waiting for their set)
-    SKEW_LIMIT_NS = 500_000_000
+    # lossless multi-view: a camera's source may not run further ahead of the
+    # others than this (its frames would pile up in the grouper)
+    SKEW_LIMIT_NS = 200_000_000
 
     def _skew_gate(self, name: str, ts: int) -> None:
         if not self.lossless or len(self.workers) < 2:
@@ -711,7 +719,7 @@ class Pipeline:
         with self._skew_cv:
             self._skew_latest[name] = ts
             self._skew_cv.notify_all()
-            while not self._abort.is_set():
+            while not self._abort.is_set() and not self._stop_intake.is_set():
                 others = [self._skew_latest.get(n) for n in self.workers
                           if n != name and n not in self._skew_finished]
                 if not others or (None not in others and ts <= min(others) + self.SKEW_LIMIT_NS):
@@ -723,96 +731,142 @@ class Pipeline:
             self._skew_finished.add(name)
             self._skew_cv.notify_all()
 
-    def _live_progress(self) -> int | None:
-        """Capture time up to which every live camera has handed over all its views.
-
-        Per camera: the frame in perception or waiting for it, else the last
-        frame captured. A set older than this minus the set wait will get no
-        more views. Cameras silent for ``_DEAD_S`` do not hold sets back."""
-        now = time.monotonic()
-        prog = []
-        for w in self.workers.values():
-            if w.last_ts is None or now - w.last_frame_mono > _DEAD_S or w.ended:
-                continue
-            busy = [t for t in (w.inflight_ts, w.pending_ts) if t is not None]
-            prog.append(min(busy) if busy else w.last_ts)
-        if prog:
-            return min(prog)
-        return max((w.last_ts for w in self.workers.values() if w.last_ts is not None), default=None)
-
-    def _perception_done(self, name: str) -> None:
+    def _source_done(self, name: str) -> None:
         with self._lock:
-            self._perc_alive.discard(name)
-            last = not self._perc_alive
+            self._src_alive.discard(name)
+            last = not self._src_alive
         if last:
-            self._fusion_box.close()
+            self._sync_box.close()
 
-    # -- fusion -------------------------------------------------------------
-    def _fusion(self) -> None:
-        pending: dict[tuple[str, int], _View] = {}
+    # -- sync: frames of one instant become one set --------------------------
+    def _sync(self) -> None:
+        pending: dict[tuple[str, int], tuple] = {}
         latest: dict[str, int] = {}
         finished: set[str] = set()
         seq = 0
-        wait_s = _POLL_S if self._grouper is None else max(self.cfg.rig.max_set_wait_ms * 0.5e-3, 0.005)
+        wait_s = _POLL_S if self._grouper is None else max(self.cfg.rig.max_set_wait_ms * 0.25e-3, 0.002)
         try:
             while True:
-                self._progress = self._live_progress()  # before taking views (see _live_progress)
-                items = self._fusion_box.get_all(wait_s)
-                if not items and self._fusion_box.drained:
+                items = self._sync_box.get_all(wait_s)
+                if not items and self._sync_box.drained:
                     break
                 if self._abort.is_set():
                     continue
-                sets: list[dict[str, _View | None]] = []
-                views = {}
+                frames = {}
                 for cam, v in items.items():
                     if v is _EOS:
                         finished.add(cam)
                     else:
-                        views[cam] = v
+                        frames[cam] = v
                 if self._grouper is None:
-                    sets = [{k: v} for k, v in views.items()]
+                    sets = [{cam: v} for cam, v in frames.items()]
                 else:
-                    for cam, v in views.items():
-                        pending[(cam, v.frame.seq)] = v
-                        latest[cam] = v.frame.timestamp_ns
-                        # the grouper runs on capture time: a view arrives after its
-                        # perception, which may take longer than the set wait
-                        self._grouper.push(v.frame, now_ns=v.frame.timestamp_ns)
-                    sets = self._poll_sets(pending, latest, finished, final=False)
-                for s in sets:
+                    try:
+                        for cam, (f, tr) in frames.items():
+                            pending[(cam, f.seq)] = (f, tr)
+                            latest[cam] = f.timestamp_ns
+                            self._arrival[cam] = time.monotonic()
+                            if self.data_time:  # the files' own time: group and wait on it
+                                self._grouper.push(f, now_ns=f.timestamp_ns)
+                            else:
+                                self._grouper.push(f)
+                        sets = self._poll_sets(pending, latest, finished, final=False)
+                    except Exception as e:
+                        _stage_error("sync", e)
+                        sets = []
+                for st in sets:
                     seq += 1
-                    self._fuse_and_send(s, seq)
+                    self._set_box.put((seq, st))
             if self._grouper is not None and not self._abort.is_set():
-                for s in self._poll_sets(pending, latest, finished, final=True):
+                for st in self._poll_sets(pending, latest, finished, final=True):
                     seq += 1
-                    self._fuse_and_send(s, seq)
+                    self._set_box.put((seq, st))
+        except Closed:
+            pass
         finally:
-            self._fit_box.close()
+            self._set_box.close()
 
     def _poll_sets(self, pending, latest, finished, final: bool) -> list[dict]:
         if final:
-            now = max(latest.values(), default=0) + 10_000_000_000
+            fsets = self._grouper.poll(max(latest.values(), default=0) + 10_000_000_000)
         elif self.lossless:
             # data time: a set is given up on only once every unfinished camera is past it
             alive = [latest.get(n) for n in self.workers if n not in finished]
             if None in alive:  # a camera has not delivered yet: its first frame may belong here
                 return []
-            now = min(alive) if alive else max(latest.values(), default=0)
-        else:
-            now = self._progress
-            if now is None:
+            fsets = self._grouper.poll(min(alive) if alive else max(latest.values(), default=0))
+        elif self.data_time:
+            # files played in real time: they started a little apart, so wait (in file
+            # time) for the camera furthest behind, unless it has gone quiet
+            mono = time.monotonic()
+            alive = [latest[n] for n in self.workers
+                     if n in latest and n not in finished and mono - self._arrival.get(n, 0.0) < _DEAD_S]
+            if not alive:
                 return []
+            fsets = self._grouper.poll(min(alive))
+        else:  # live cameras: capture times of one instant are close; wait on arrival
+            fsets = self._grouper.poll(time.monotonic_ns())
         out = []
-        for fs in self._grouper.poll(now):
-            views: dict[str, _View | None] = {}
+        for fs in fsets:
+            views = {}
             for cam, f in fs.frames.items():
-                views[cam] = None if f is None else pending.pop((cam, f.seq), None)
-            out.append(views)
-        if pending and out:  # forget views the grouper dropped (well older than the newest set)
-            newest = max((v.frame.timestamp_ns for s in out for v in s.values() if v is not None), default=0)
-            for k in [k for k, v in pending.items() if v.frame.timestamp_ns < newest - 2_000_000_000]:
+                if f is not None and (cam, f.seq) in pending:
+                    views[cam] = pending.pop((cam, f.seq))
+            if views:
+                out.append(views)
+        if pending and out:  # forget frames the grouper dropped (well older than the newest set)
+            newest = max(f.timestamp_ns for st in out for f, _ in st.values())
+            for k in [k for k, (f, _) in pending.items() if f.timestamp_ns < newest - 2_000_000_000]:
                 del pending[k]
         return out
+
+    # -- perception: every camera of a set at once (fork-join) -------------
+    def _perceive_sets(self) -> None:
+        try:
+            while True:
+                item = self._set_box.get(_POLL_S)
+                if item is None:
+                    if self._set_box.drained:
+                        break
+                    continue
+                seq, frames = item
+                if self._abort.is_set():
+                    continue
+                for cam, job in frames.items():
+                    self.workers[cam].job.put(job)
+                views: dict[str, _View] = {}
+                while len(views) < len(frames):
+                    try:
+                        cam, v = self._perc_results.get(timeout=_POLL_S)
+                    except queue.Empty:
+                        if self._abort.is_set() and not any(w.alive for w in self.workers.values()):
+                            break
+                        continue
+                    views[cam] = v
+                if views and not self._abort.is_set():
+                    self._fusion_box.put((seq, views))
+        except Closed:
+            pass
+        finally:
+            for w in self.workers.values():
+                w.job.close()
+            self._fusion_box.close()
+
+    # -- fusion ---------------------------------------------------------------
+    def _fusion(self) -> None:
+        try:
+            while True:
+                item = self._fusion_box.get(_POLL_S)
+                if item is None:
+                    if self._fusion_box.drained:
+                        break
+                    continue
+                if self._abort.is_set():
+                    continue
+                seq, views = item
+                self._fuse_and_send(views, seq)
+        finally:
+            self._fit_box.close()
 
     def _fuse_and_send(self, views: dict[str, _View | None], seq: int) -> None:
         present = {k: v for k, v in views.items() if v is not None}
@@ -1067,9 +1121,9 @@ class Pipeline:
 
     # -- stats ------------------------------------------------------------
     def stats(self) -> dict:
-        drops = {f"perception:{n}": w.box.drops for n, w in self.workers.items()}
-        for k, v in self._fusion_box.drops.items():
-            drops[f"fusion:{k}"] = v
+        drops = {f"sync:{n}": self._sync_box.drops.get(n, 0) for n in self.workers}
+        drops["sets"] = self._set_box.drops  # frame sets perception had no time for
+        drops["fusion"] = self._fusion_box.drops
         drops["fit"] = self._fit_box.drops
         if self._recorder is not None:
             drops["recorder"] = self._recorder.drops

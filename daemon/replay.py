@@ -223,8 +223,8 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         if max_frames is not None and len(results) >= max_frames:
             enough.set()
 
-    pipe = Pipeline(cfg, components, lossless=fast, on_result=collect, recording_path=out_recording,
-                    calibration=calibration)
+    pipe = Pipeline(cfg, components, lossless=fast, data_time=True, on_result=collect,
+                    recording_path=out_recording, calibration=calibration)
     if preview is not None:
         pipe.add_frame_listener(preview.publish_frame)
         pipe.add_keypoint_listener(preview.publish_keypoints)

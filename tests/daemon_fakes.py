@@ -27,12 +27,16 @@ BASE_UV = np.stack([np.linspace(10, 50, 26), np.linspace(5, 40, 26)], axis=1)
 class FakeRig:
     """Shared state of fake cameras: which are unplugged, per-frame meta flags."""
 
-    def __init__(self, fps: float = 200.0, n_frames: int | None = None, file_time: bool = False, meta_fn=None):
+    def __init__(self, fps: float = 200.0, n_frames: int | None = None, file_time: bool = False, meta_fn=None,
+                 timeline: dict[str, float] | None = None):
         self.fps = fps
         self.n_frames = n_frames
         self.file_time = file_time  # timestamps from the frame index (like a video file)
         self.meta_fn = meta_fn or (lambda cam, seq: {})
         self.unplugged: set[str] = set()
+        # like files played in real time: each camera on its own timeline that starts
+        # this many seconds late, frames paced and carrying meta["pts_ns"]
+        self.timeline = timeline
         self.opens = collections.Counter()
         self.lock = threading.Lock()
         self.t0_ns = time.monotonic_ns()
@@ -47,6 +51,7 @@ class FakeCamera:
         self.seq = 0
         self.is_open = False
         self.eof = False
+        self._t0 = None
         self.stats = {"reconnects": 0, "failures": 0}
 
     def open(self):
@@ -67,6 +72,18 @@ class FakeCamera:
             self.eof = True
             return None
         period = 1e9 / self.rig.fps
+        if self.rig.timeline is not None:
+            if self._t0 is None:
+                time.sleep(self.rig.timeline.get(self.name, 0.0))
+                self._t0 = time.monotonic_ns()
+            pts = int(self.seq * period)
+            delay = (self._t0 + pts - time.monotonic_ns()) / 1e9
+            if delay > 0:
+                time.sleep(min(delay, timeout))
+            f = Frame(self.name, np.full((H, W, 3), self.seq % 256, np.uint8), self._t0 + pts, seq=self.seq,
+                      meta={"pts_ns": pts, **self.rig.meta_fn(self.name, self.seq)})
+            self.seq += 1
+            return f
         if self.rig.file_time:
             ts = int(self.seq * period)
         else:

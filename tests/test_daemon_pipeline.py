@@ -384,3 +384,16 @@ def test_live_views_slower_than_the_set_wait_still_join_their_set(grouper):
     # cam1 drops frames (it is slow), but every view it does make is fused with its set
     # (the old grouping on arrival time fused almost none of them)
     assert with_cam1 >= 0.75 * calls["cam1"] - 2 and with_cam1 > 5, (with_cam1, calls)
+
+
+def test_files_replayed_in_real_time_that_start_apart_still_form_complete_sets():
+    names = ["cam0", "cam1"]
+    fitter = FakeFitter()
+    rig = FakeRig(fps=30, timeline={"cam1": 0.12})  # cam1 starts 120 ms late (> max_set_wait_ms)
+    comp = make_components(rig, [FakeSink(queue_len=1000)], fitter, calibration_for(names))
+    pipe = Pipeline(config(2, calibrated=True), comp, lossless=False, data_time=True)
+    pipe.start()
+    assert wait_until(lambda: len(fitter.fits) > 15, 10)
+    pipe.stop(3)
+    full = sum(1 for f in fitter.fits[3:] if f[1] == ("cam0", "cam1") or set(f[1]) == set(names))
+    assert full >= 0.8 * len(fitter.fits[3:]), fitter.fits
