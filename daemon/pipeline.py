@@ -844,7 +844,8 @@ class Pipeline:
                         continue
                     views[cam] = v
                 if views and not self._abort.is_set():
-                    self._fusion_box.put((seq, views))
+                    # configured camera order, whatever order the answers came in
+                    self._fusion_box.put((seq, {n: views[n] for n in self.workers if n in views}))
         except Closed:
             pass
         finally:
