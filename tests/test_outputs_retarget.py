@@ -81,3 +81,18 @@ def test_config_rejects_bad_channels():
         ch(max_speed=0.0)
     with pytest.raises(ValueError, match="finite"):
         ch(max=float("inf"))
+
+
+def test_quaternion_swing_twist_equals_the_library_split():
+    from mocapd.drivers.outputs.retarget import _swing_twist_rotvec
+    from mocapd.fitting import rotations as rot
+
+    rng = np.random.default_rng(7)
+    aa = rng.normal(scale=1.2, size=(200, 3))
+    axes = rng.normal(size=(200, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    ang, swing = _swing_twist_rotvec(aa, axes)
+    sR, ang2 = rot.swing_twist(rot.rotvec_to_rotmat(aa), axes)
+    np.testing.assert_allclose(ang, ang2, atol=1e-9)
+    np.testing.assert_allclose(rot.rotvec_to_rotmat(swing), sR, atol=1e-9)
+    assert np.abs(np.sum(swing * axes, axis=1)).max() < 1e-9  # the swing is perpendicular to the axis
