@@ -228,3 +228,20 @@ def test_mcap_replay_keeps_recorded_spacing_and_calibration(tmp_path):
     assert np.allclose(frames[0].camera_model.K, rec.calibration["cam"].K)
     # same pixels as the recording holds
     assert np.array_equal(frames[5].image_bgr, rec.frames["cam"][5].image_bgr)
+
+
+def test_sources_open_together_share_a_timeline_without_sync(tmp_path):
+    v = _video(tmp_path / "v.avi")
+    a = open_camera(CameraConfig(name="a", kind="video", path=str(v), realtime=True)).open()
+    fa = [a.read(1.0) for _ in range(3)]
+    time.sleep(0.2)                                   # b starts 0.2 s (8 frames) later
+    b = open_camera(CameraConfig(name="b", kind="video", path=str(v), realtime=True)).open()
+    fb = [b.read(1.0) for _ in range(3)]
+    assert [f.timestamp_ns for f in fa] == [f.timestamp_ns for f in fb]   # same instant, same time
+    a.close()
+    b.close()
+    c = open_camera(CameraConfig(name="c", kind="video", path=str(v), realtime=True)).open()
+    t0 = time.monotonic_ns()
+    fc = c.read(1.0)
+    c.close()
+    assert abs(fc.timestamp_ns - t0) < 0.1e9          # all closed before: a new timeline starts now

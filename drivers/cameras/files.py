@@ -1,7 +1,8 @@
 """Video files (``kind = "video"``) and image folders (``kind = "images"``).
 
 Both play on a timeline ``t0 + pts``: ``t0`` is the host monotonic time of the
-first frame, ``pts`` the frame's time in the file (a video's own frame times
+first frame (shared by all file-like sources open at the same time, see
+``_SharedEpoch``), ``pts`` the frame's time in the file (a video's own frame times
 when the container gives them, else index / fps). With
 ``realtime = true`` a frame is delivered when its time comes (the recorded
 timing); with ``realtime = false`` as fast as the reader asks, still stamped
@@ -12,6 +13,7 @@ running.
 
 from __future__ import annotations
 
+import threading
 import time
 from pathlib import Path
 
@@ -25,10 +27,38 @@ from mocapd.drivers.cameras.base import CameraSource, EndOfStream, RawFrame
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
 
+class _SharedEpoch:
+    """One timeline for the file-like sources that are open at the same time.
+
+    The first of them to read sets the epoch; the others join it, so the frames of
+    one instant of a take carry one timestamp however far apart the sources were
+    started (a late one catches up). When the last of them closes, the next
+    source starts a new timeline. ``set_epoch`` overrides it per source."""
+
+    _lock = threading.Lock()
+    _members: set[int] = set()
+    _epoch: int | None = None
+
+    @classmethod
+    def join(cls, src, first_pts_ns: int) -> int:
+        with cls._lock:
+            if cls._epoch is None:
+                cls._epoch = time.monotonic_ns() - first_pts_ns
+            cls._members.add(id(src))
+            return cls._epoch
+
+    @classmethod
+    def leave(cls, src) -> None:
+        with cls._lock:
+            cls._members.discard(id(src))
+            if not cls._members:
+                cls._epoch = None
+
+
 class _TimelineSource(CameraSource):
     """Shared pacing of finite sources: subclasses give ``_next_image() -> (img, pts_ns, meta)``
-    and raise EndOfStream at their end (``_rewind()`` starts again). The timeline starts
-    at the first read unless :meth:`set_epoch` put it on a shared one."""
+    and raise EndOfStream at their end (``_rewind()`` starts again). The timeline is the
+    shared one of the sources open together, unless :meth:`set_epoch` gives another."""
 
     detect_identical_frames = False  # a file may repeat a frame on purpose
 
@@ -45,6 +75,10 @@ class _TimelineSource(CameraSource):
         before the first read. :func:`mocapd.drivers.cameras.sync_timelines` does it
         for all the sources of one rig, so several files of one take stay in step."""
         self._t0 = int(epoch_ns)
+
+    def close(self) -> None:
+        super().close()
+        _SharedEpoch.leave(self)
 
     def _next_image(self) -> tuple[np.ndarray, int, dict]:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -69,7 +103,7 @@ class _TimelineSource(CameraSource):
             pts += self._loop_offset_ns
             self._last_pts_ns = pts
             if self._t0 is None:
-                self._t0 = time.monotonic_ns() - pts
+                self._t0 = _SharedEpoch.join(self, pts)
             meta = {**meta, "pts_ns": pts}
             self._pending = RawFrame(img, self._t0 + pts, None, None, meta)
         raw = self._pending
