@@ -73,7 +73,7 @@ def test_replay_config_rejects_what_it_cannot_play(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.realdata
-def test_replay_cli_on_the_demo_clip_is_deterministic(tmp_path, pose2sim_demo):
+def test_replay_cli_two_views_on_the_demo_clip_is_byte_identical(tmp_path, pose2sim_demo):
     pytest.importorskip("mocapd.fitting.streaming")
     from mocapd.daemon.errors import MocapError
     from mocapd.fitting.body_model import load_body_model
@@ -88,19 +88,21 @@ def test_replay_cli_on_the_demo_clip_is_deterministic(tmp_path, pose2sim_demo):
         save_body_model(make_toy_body(), tmp_path / "toy.npz")
         (tmp_path / "c.toml").write_text(f'[fitting]\nbody = "{tmp_path / "toy.npz"}"\n')
         cfg = ["--config", str(tmp_path / "c.toml")]
-    vid = pose2sim_demo / "videos" / "cam01.mp4"
+    vids = [str(pose2sim_demo / "videos" / f"cam0{i}.mp4") for i in (1, 2)]
+    calib = str(pose2sim_demo / "calibration" / "Calib.qca.txt")
     outs = []
     for k in range(2):
         out = tmp_path / f"p{k}.npz"
-        r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "replay", str(vid), "--fast", *cfg,
-                            "--max-frames", "10", "--no-outputs", "--out-poses", str(out)],
+        r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "replay", *vids, "--calib", calib, "--fast",
+                            *cfg, "--max-frames", "5", "--no-outputs", "--out-poses", str(out)],
                            capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr[-2000:]
         outs.append(out.read_bytes())
     assert outs[0] == outs[1]
     d = np.load(tmp_path / "p0.npz")
-    assert d["poses"].shape == (10, 72) and (d["tracking"] != "none").sum() >= 8
-    assert np.isfinite(d["poses"][d["tracking"] == "tracking"]).all()
+    assert d["poses"].shape == (5, 72) and (d["tracking"] == "tracking").all()
+    assert np.isfinite(d["poses"]).all() and str(d["frame"]) == "world"  # triangulated, fitted in the world
+    assert (d["kp2d_conf"].sum(axis=2) > 0).all()  # both views in every set
 
 
 def test_replay_of_a_recording_gives_back_its_frames(tmp_path):
