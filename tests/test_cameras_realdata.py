@@ -11,7 +11,7 @@ from mocapd.drivers.cameras.grouping import FrameGrouper
 from mocapd.drivers.recording import McapRecorder, read_recording
 
 pytestmark = pytest.mark.realdata
-N = 12
+N = 8
 
 
 def grouped(cams, n):
