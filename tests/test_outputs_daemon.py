@@ -1,0 +1,81 @@
+"""The real sinks behind the daemon's pipeline (fake cameras, detector and fitter from daemon_fakes)."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import threading
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from daemon_fakes import FakeRig, config, make_components  # noqa: E402
+
+from mocapd.daemon.pipeline import Pipeline  # noqa: E402
+from mocapd.daemon.sinks import SinkFanout, build_sinks  # noqa: E402
+
+CHANNEL = {"name": "pelvis_pitch", "index": 0, "joint": "pelvis", "angle": "euler_x", "unit": "us",
+           "gain": 20000.0, "offset": 1500.0, "neutral": 1500.0, "min": 1000.0, "max": 2000.0,
+           "max_speed": 4000.0}
+
+
+def test_pipeline_drives_a_maestro_on_loop_and_estop_stops_it():
+    built = []
+
+    def real_build(outputs, d):
+        built.extend(build_sinks(outputs, d))
+        return built
+
+    comp = dataclasses.replace(make_components(FakeRig(fps=100)), build_sinks=real_build, make_fanout=SinkFanout)
+    cfg = config(1, outputs=[{"kind": "maestro", "port": "loop://", "rate_hz": 100, "ramp_s": 0.1,
+                              "channels": [CHANNEL]}])
+    pipe = Pipeline(cfg, comp)
+    frames: list[float] = []
+    stop = threading.Event()
+
+    def reader():  # the Maestro's end of the wire: decode every Set Target (skip Set Speed)
+        buf = b""
+        while not stop.is_set():
+            ser = built[0].driver.link.serial if built else None
+            try:
+                buf += ser.read(ser.in_waiting or 1)
+            except Exception:  # not open yet / closed
+                time.sleep(0.005)
+                continue
+            while len(buf) >= 4:
+                cmd, _ch, lo, hi = buf[:4]
+                buf = buf[4:]
+                if cmd == 0x84:
+                    frames.append(((hi << 7) | lo) / 4.0)
+
+    th = threading.Thread(target=reader, daemon=True)
+    th.start()
+    pipe.start()
+    try:
+        end = time.monotonic() + 10
+        while len(frames) < 40 and time.monotonic() < end:
+            time.sleep(0.02)
+        assert len(frames) >= 40 and all(1000.0 <= f <= 2000.0 for f in frames)
+        assert max(frames) > 1500.0  # the fake fitter's pelvis pitch grows: the servo follows
+        n = len(frames)
+        pipe.estop()
+        time.sleep(0.3)
+        assert 0.0 in frames[n:]  # pulses off
+        k = len(frames)
+        time.sleep(0.2)
+        assert len(frames) == k  # latched: nothing more on the wire
+        st = pipe.stats()["sinks"]["maestro"]
+        assert st["estop"] and st["state"] == "estop" and st["errors"] == 0
+        pipe.clear_estop()
+        time.sleep(0.3)
+        assert len(frames) > k and all(1000.0 <= f <= 2000.0 for f in frames[k:])
+        real_close = built[0].driver.close
+        built[0].driver.close = lambda: None  # keep loop:// readable until the reader has the last bytes
+        pipe.stop(2)
+        time.sleep(0.2)
+        assert frames[-1] == 0.0  # a clean stop ends with the pulses off
+        real_close()
+    finally:
+        pipe.stop(2)
+        stop.set()
+        th.join(2)
