@@ -92,6 +92,60 @@ def run(views: int, seconds: float) -> dict:
     return out
 
 
+class _NullDetector:
+    """Fixed keypoints at no cost: what is left is the daemon's own work."""
+
+    def __init__(self, cfg=None):
+        import numpy as np
+
+        from mocapd.fitting.types import Keypoints2p5D
+
+        self._kp = Keypoints2p5D
+        self._uv = np.stack([np.linspace(300, 700, 26), np.linspace(300, 1600, 26)], axis=1)
+
+    def process(self, frame):
+        return self._kp(frame.camera, frame.timestamp_ns, self._uv, np.zeros(26), np.full(26, 0.9), seq=frame.seq)
+
+    def reset(self):
+        pass
+
+
+class _NullFitter:
+    body = None
+
+    def fit(self, kp, cameras=None):
+        from mocapd.fitting.types import BodyPose
+
+        t = kp.xyz_m[kp.conf > 0].mean(axis=0)
+        return BodyPose(kp.timestamp_ns, np.zeros((24, 3)), np.zeros(10), t, 1.0, np.tile(t, (24, 1)), kp.xyz_m,
+                        frame=kp.frame)
+
+    def reset(self):
+        pass
+
+
+def overhead(views: int, seconds: float) -> dict:
+    """The live pipeline with zero-cost perception and fitting: decode, grouping,
+    hand-overs, lifting/triangulation, filter and publish only."""
+    from mocapd.daemon.datasets import pose2sim_demo, pose2sim_videos
+    from mocapd.daemon.pipeline import Pipeline, default_components
+
+    root, vids = pose2sim_demo(), pose2sim_videos()[:views]
+    cfg = _cfg(vids, realtime=True, loop=True)
+    comp = default_components()
+    comp.make_detector = _NullDetector
+    comp.make_fitter = lambda c: _NullFitter()
+    results = []
+    pipe = Pipeline(cfg, comp, data_time=True, calibration=_calib(root, [c.name for c in cfg.cameras]),
+                    on_result=results.append)
+    pipe.start()
+    time.sleep(seconds)
+    pipe.stop(5)
+    e2e = np.array([r.e2e_ms for r in results if r.e2e_ms is not None])
+    return {"views": views, "poses_per_s": len(e2e) / seconds, "p50": np.percentile(e2e, 50),
+            "p99": np.percentile(e2e, 99)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=8.0, help="live run length per view count")
@@ -104,6 +158,7 @@ def main(argv=None) -> int:
 
     logging.basicConfig(level=logging.WARNING)
     rows = [run(v, a.seconds) for v in a.views]
+    over = [overhead(v, min(a.seconds, 5.0)) for v in a.views]
     print(f"pipeline benchmark: Pose2Sim demo clip (1080x1920, 60 fps), {os.cpu_count()} CPU cores, "
           f"load average {os.getloadavg()[0]:.1f}")
     hdr = ("views", "live poses/s", "e2e p50 ms", "e2e p99 ms", "inference p50", "perception p50", "fit p50",
@@ -120,6 +175,10 @@ def main(argv=None) -> int:
         ]))
     print("beyond inference = end-to-end latency minus the slowest view's ONNX inference, per pose;")
     print("slots+fusion+filter = e2e minus perception and fitting: waits in the latest-value slots and hand-overs")
+    print("\nthe daemon alone (zero-cost perception and fitting; video decode, grouping, hand-overs, fusion, publish):")
+    print("views | poses/s | e2e p50 ms | e2e p99 ms")
+    for r in over:
+        print(f"{r['views']} | {r['poses_per_s']:.1f} | {r['p50']:.2f} | {r['p99']:.2f}")
     return 0
 
 
