@@ -399,3 +399,26 @@ def test_preview_page_is_served_by_the_daemon_and_fed_from_the_listeners(tmp_pat
     assert svc.run() == 0
     t.join(5)
     assert seen["status"] == 200 and "<html" in seen["html"].lower()
+
+
+def test_sigterm_finishes_within_the_shutdown_limit_even_with_a_stuck_stage(tmp_path):
+    from daemon_fakes import FakeFitter
+
+    sink = FakeSink()
+    svc = Service(write_cfg(tmp_path / "m.toml"), make_components(FakeRig(fps=100), [sink], FakeFitter(delay_s=8.0)),
+                  Notifier(env={}))
+    t_term = {}
+
+    def script():
+        assert svc.started.wait(5)
+        time.sleep(0.5)  # the fitter is now stuck in an 8 s call
+        t_term["t"] = time.monotonic()
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    rc = svc.run()
+    took = time.monotonic() - t_term["t"]
+    t.join(5)
+    assert took < 2.0 + 1.0  # daemon.shutdown_timeout_s = 2 in this config
+    assert rc == 1  # reported: not everything finished in time
+    assert sink.safe_state  # but the sinks were brought to their safe state
