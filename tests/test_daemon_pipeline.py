@@ -397,3 +397,31 @@ def test_files_replayed_in_real_time_that_start_apart_still_form_complete_sets()
     pipe.stop(3)
     full = sum(1 for f in fitter.fits[3:] if f[1] == ("cam0", "cam1") or set(f[1]) == set(names))
     assert full >= 0.8 * len(fitter.fits[3:]), fitter.fits
+
+
+def test_real_camera_driver_vanishes_and_returns():
+    """The cameras' own fake device (real CameraSource base: reconnect with back-off)."""
+    from mocapd.daemon.config import validate_dict
+    from mocapd.drivers.cameras import open_camera
+
+    cfg = validate_dict({
+        "cameras": [{"name": "cam0", "kind": "fake", "width": 160, "height": 120, "fps": 60,
+                     "read_timeout_s": 0.2, "reconnect_max_s": 0.2, "open_timeout_s": 0.5}],
+        "filter": {"lost_after_s": 0.1}, "metrics": {"enabled": False}, "preview": {"enabled": False}})
+    sink = FakeSink(queue_len=10000)
+    comp = make_components(FakeRig(), [sink])
+    comp.open_camera = open_camera
+    pipe = Pipeline(cfg, comp)
+    pipe.start()
+    assert wait_until(lambda: len(sink.received) > 10)
+    src = pipe.workers["cam0"].src
+    src.unplugged = True
+    assert wait_until(lambda: not pipe.workers["cam0"].up, 3)
+    n = len(sink.received)
+    time.sleep(0.4)
+    assert len(sink.received) <= n + 3
+    src.unplugged = False
+    assert wait_until(lambda: len(sink.received) > n + 10, 5)
+    st = pipe.stats()["cameras"]["cam0"]
+    pipe.stop(3)
+    assert st["up"] and st["failures"] >= 1 and st["reconnects"] >= 1
