@@ -1115,10 +1115,26 @@ class Pipeline:
                 log.error("sinks: stop failed: %s", e)
                 ok = False
         if self._recorder is not None:
-            ok &= self._recorder.close(max(end - time.monotonic(), 0.5))
+            rec_ok = self._recorder.close(max(end - time.monotonic(), 0.5))
+            ok &= rec_ok
+            if self.cfg.recording.queue_refine:
+                self._queue_refine()
         self._dispatch.stop(0.5)
         self._done.set()
         return ok
+
+    def _queue_refine(self) -> None:
+        """A finished recording goes to the A-NeRF refinement queue (recording.queue_refine)."""
+        path = getattr(self, "recording_file", None)
+        if path is None or not Path(path).exists():
+            return
+        try:
+            from mocapd.daemon.refine_queue import RefineQueue
+
+            job = RefineQueue(self.cfg.resolve_path(self.cfg.refine.queue_dir)).submit(path)
+            log.info("recording %s queued for refinement (%s)", path, getattr(job, "id", job))
+        except Exception as e:  # refinement is optional: the recording itself is safe
+            log.error("could not queue %s for refinement: %s", path, e)
 
     # -- stats ------------------------------------------------------------
     def stats(self) -> dict:

@@ -422,3 +422,29 @@ def test_sigterm_finishes_within_the_shutdown_limit_even_with_a_stuck_stage(tmp_
     assert took < 2.0 + 1.0  # daemon.shutdown_timeout_s = 2 in this config
     assert rc == 1  # reported: not everything finished in time
     assert sink.safe_state  # but the sinks were brought to their safe state
+
+
+def test_finished_recording_is_queued_for_refinement(tmp_path):
+    rec_mod = pytest.importorskip("mocapd.drivers.recording")
+    rq = pytest.importorskip("mocapd.daemon.refine_queue")
+    cfg = write_cfg(tmp_path / "m.toml", extra=f"""
+[recording]
+enabled = true
+dir = "{tmp_path / 'rec'}"
+queue_refine = true
+
+[refine]
+queue_dir = "{tmp_path / 'queue'}"
+""")
+    svc = Service(cfg, make_components(FakeRig(fps=100), recorder=rec_mod.McapRecorder), Notifier(env={}))
+
+    def script():
+        assert svc.started.wait(5)
+        assert wait_until(lambda: svc.pipeline.published > 10, 5)
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    assert svc.run() == 0
+    t.join(5)
+    jobs = rq.RefineQueue(tmp_path / "queue").jobs("pending")
+    assert len(jobs) == 1
