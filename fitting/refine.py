@@ -261,10 +261,9 @@ class Refiner:
                  max_step: float = 0.3):  # fmt: skip
         """Levenberg-Marquardt from ``init``; returns (FitState, RefineInfo).
 
-        Marquardt damping (``lam`` x diag), /3 on success, x8 on failure; a step that
-        turns any joint by more than ``max_step`` rad is scaled down to it (fewer
-        rejected first steps from KAMA: -8 % keypoint error after 5 iterations at 20 mm
-        noise in bench/fitting.py's setting)."""
+        Marquardt damping (``lam`` x diag), /3 on success, x8 on failure; no joint
+        turns by more than ``max_step`` rad in one step (fewer rejected first steps
+        from KAMA)."""
         x = self.pack(init)
         bf = init.betas
         cost, H, g = self.evaluate(x, fd, bf)
@@ -284,13 +283,15 @@ class Refiner:
                 step[fr] = dx
             else:
                 step = dx
-            m = np.sqrt(
-                np.einsum(
-                    "ji,ji->j", step[:_NT].reshape(N_JOINTS, 3), step[:_NT].reshape(N_JOINTS, 3)
-                ).max()
-            )
-            if m > max_step:
-                step = step * (max_step / m)
+            # each joint's rotation step capped at max_step (not the whole step: joints
+            # with little curvature, e.g. unseen hands, would shrink everything else)
+            st3 = step[:_NT].reshape(N_JOINTS, 3)
+            m = np.sqrt(np.einsum("ji,ji->j", st3, st3))
+            if m.max() > max_step:
+                step = step.copy()
+                step[:_NT] = (
+                    st3 * np.minimum(1.0, max_step / np.maximum(m, 1e-12))[:, None]
+                ).ravel()
             xn = x + step
             xn[self._i_s] = max(xn[self._i_s], 1e-3)
             cn, Hn, gn = self.evaluate(xn, fd, bf)
