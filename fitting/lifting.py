@@ -202,6 +202,8 @@ def lift(
     depth_unit: for rel_depth — "pixels" (BlazePose z), "metres", or "bone"
         (units of the reference-bone sum).
     Keypoints with confidence 0 are placed at the root (confidence stays 0).
+    When the root depth cannot be determined (no confident reference bone and no
+    sensor depth) or falls behind the camera, ``xyz_m`` is all NaN.
     """
     import time
 
@@ -236,9 +238,11 @@ def lift(
             R = nh * (1.0 + rd / f)[:, None]  # X = Z * R
             if root_depth_m is not None:
                 Z = float(root_depth_m)
-            else:
+            elif wb.sum() > 0:
                 lr = np.linalg.norm(R[b[:, 1]] - R[b[:, 0]], axis=-1)
                 Z = float((wb * bones * lr).sum() / max((wb * lr * lr).sum(), 1e-12))
+            else:
+                Z = float("nan")  # no reference bone seen: the metric scale is unknown
             X = Z * R
         elif depth_unit in ("metres", "bone"):
             dz = rd * (bones.sum() if depth_unit == "bone" else 1.0)
@@ -250,6 +254,11 @@ def lift(
             raise ValueError(f"unknown depth_unit {depth_unit!r}")
     else:
         raise ValueError(f"unknown lifting method {method!r}")
+    if not np.isfinite(X[HIP]).all() or X[HIP, 2] <= 0:
+        # root depth undetermined (no reference bone seen, no sensor depth) or behind
+        # the camera: NaN (callers drop it), never points at the camera centre with a confidence
+        log.debug("lift %s: root depth undetermined (root at %s)", kp.camera, X[HIP])
+        X = np.full((26, 3), np.nan)
     X = np.where((conf > 0)[:, None], X, X[HIP])
     ms = (time.perf_counter() - t0) * 1e3
     return Keypoints3D(

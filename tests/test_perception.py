@@ -367,6 +367,21 @@ def test_lift_relative_depth_pixels_and_iqbal_closed_form():
     assert np.isfinite(k3t.xyz_m).all()
 
 
+def test_lift_without_a_reference_bone_is_nan_not_the_camera_centre():
+    cam, Xc, uv, conf = _body_and_camera(seed=4)
+    f = cam.K[0, 0]
+    z_px = f * (Xc[:, 2] / Xc[19, 2] - 1.0)
+    head_only = np.zeros(26)
+    head_only[[0, 1, 2, 19]] = 0.9  # no shoulder/hip/limb pair: nothing pins the metric scale
+    for unit, rd in (("pixels", z_px), ("metres", Xc[:, 2] - Xc[19, 2])):
+        k3 = lift(Keypoints2p5D("c", 0, uv, rd, head_only), cam, method="rel_depth", depth_unit=unit)
+        assert np.isnan(k3.xyz_m).all(), unit
+        # a sensor's root depth still places it
+        k3d = lift(Keypoints2p5D("c", 0, uv, rd, head_only), cam, root_depth_m=Xc[19, 2],
+                   method="rel_depth", depth_unit=unit)
+        assert k3d.xyz_m[19] == pytest.approx(Xc[19], abs=1e-9), unit
+
+
 def test_detector_reports_the_depth_unit_for_lifting(tmp_path):
     k = len(K_NAMES)
     spec = _tiny_model(
@@ -381,3 +396,4 @@ def test_detector_reports_the_depth_unit_for_lifting(tmp_path):
     assert det.depth_unit == "bone"
     bp = PersonKeypointDetector(ModelConfig(warmup_runs=0), with_mask=False)
     assert bp.depth_unit == "pixels"
+
