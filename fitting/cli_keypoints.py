@@ -146,7 +146,12 @@ def _camera_model(args, name: str, size_wh):
         from mocapd.daemon.errors import ConfigError
 
         raise ConfigError(f"{args.camera_calib}: no camera {key!r} (has {sorted(cams)})")
-    return cams[key]
+    try:  # a calibration made at another resolution: K follows the frames (or a clear error)
+        return cams[key].for_image_size(size_wh)
+    except ValueError as e:
+        from mocapd.daemon.errors import ConfigError
+
+        raise ConfigError(f"{args.camera_calib}: {e}") from e
 
 
 def main(args) -> int:

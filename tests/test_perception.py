@@ -397,3 +397,19 @@ def test_detector_reports_the_depth_unit_for_lifting(tmp_path):
     bp = PersonKeypointDetector(ModelConfig(warmup_runs=0), with_mask=False)
     assert bp.depth_unit == "pixels"
 
+
+def test_keypoints_verb_adapts_the_calibration_to_the_frame_size(tmp_path):
+    import argparse
+
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.errors import ConfigError
+    from mocapd.fitting.cli_keypoints import _camera_model
+
+    cam = CameraModel.from_fov("cam01", (1920, 1080), 70.0)
+    save_calibration({"cam01": cam}, tmp_path / "calib.toml")
+    args = argparse.Namespace(camera_calib=str(tmp_path / "calib.toml"), camera=None, hfov=70.0)
+    half = _camera_model(args, "cam01", (960, 540))  # the same camera, video at half resolution
+    assert half.size_wh == (960, 540)
+    np.testing.assert_allclose(half.K[:2], cam.K[:2] * 0.5, atol=0.5)
+    with pytest.raises(ConfigError, match="calib.toml.*1920x1080.*640x640"):
+        _camera_model(args, "cam01", (640, 640))
