@@ -48,7 +48,7 @@ def integral_2p5d(
     Returns ``uv (K, 2)`` in heatmap pixels (x = column, y = row, pixel centres
     at integers), ``depth (K,)`` = sum softmax(beta H) * D, ``conf (K,)``:
     ``peak_sigmoid`` = sigmoid of the largest raw heatmap value, ``peak_prob`` =
-    the largest softmax probability times H*W clipped to 1, ``none`` = ones.
+    the largest softmax probability (1 for a one-pixel peak), ``none`` = ones.
     """
     H = np.asarray(heatmaps, np.float64)
     D = np.asarray(depthmaps, np.float64)
@@ -68,7 +68,7 @@ def integral_2p5d(
     if conf == "peak_sigmoid":
         c = _sigmoid(H.reshape(k, -1).max(axis=1))
     elif conf == "peak_prob":
-        c = np.clip(p.reshape(k, -1).max(axis=1) * h * w / (h * w), 0, 1)
+        c = p.reshape(k, -1).max(axis=1)
     elif conf == "none":
         c = np.ones(k)
     else:
