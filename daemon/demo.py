@@ -131,6 +131,31 @@ def _shade_mesh(img: np.ndarray, uv: np.ndarray, z: np.ndarray, faces: np.ndarra
     cv2.addWeighted(layer, alpha, img, 1 - alpha, 0, dst=img)
 
 
+_WINDING: dict[int, int] = {}
+
+
+def draw_mesh(img: np.ndarray, verts_cam: np.ndarray, uv: np.ndarray, faces: np.ndarray,
+              color=(80, 170, 255), alpha: float = 0.5) -> None:
+    """Blend the body mesh over ``img`` in place: z-buffered (the cameras' numpy
+    rasterizer), lit from the camera. verts_cam (V,3) camera metres, uv (V,2) pixels."""
+    try:
+        from mocapd.drivers.cameras.raster import rasterize, vertex_normals, winding_sign
+    except ImportError:
+        _shade_mesh(img, uv, verts_cam[:, 2], faces, color, alpha)
+        return
+    key = id(faces)
+    if key not in _WINDING:
+        _WINDING[key] = winding_sign(verts_cam, faces)
+    n = vertex_normals(verts_cam, faces)
+    view = verts_cam / np.maximum(np.linalg.norm(verts_cam, axis=1, keepdims=True), 1e-9)
+    lit = np.clip(np.abs((n * view).sum(axis=1)), 0.25, 1.0)[:, None]
+    cols = lit * np.asarray(color, np.float64)[None]
+    h, w = img.shape[:2]
+    rgb, _, fid = rasterize(uv, verts_cam[:, 2], faces, cols, (w, h), cull=_WINDING[key])
+    m = fid >= 0
+    img[m] = (alpha * rgb[m] + (1 - alpha) * img[m]).astype(np.uint8)
+
+
 def draw_keypoints(img: np.ndarray, uv: np.ndarray, conf: np.ndarray, thr: float = 0.3, scale: float = 1.0) -> None:
     p = uv * scale
     for a, b in HALPE_BONES:
@@ -152,11 +177,13 @@ def render_overlay(video: Path, run, view: str, camera_model, body, out_video: P
     for r in run.results:
         by_index.setdefault(int(round(r.timestamp_ns * fps / 1e9)) % max(n, 1), r)
     writer = None
+    faces = np.asarray(body.faces) if body is not None else None
     frames_out: list[np.ndarray] = []
     drawn = meshes = 0
     last = None
     i = 0
-    while True:
+    last_index = max(by_index, default=-1)
+    while i <= last_index:  # the frames that were replayed
         ok, img = cap.read()
         if not ok:
             break
@@ -168,7 +195,7 @@ def render_overlay(video: Path, run, view: str, camera_model, body, out_video: P
                 v = body.vertices(r.pose.pose_aa.reshape(1, 72), r.pose.betas, r.pose.trans_m[None], r.pose.scale)[0]
                 xc = camera_model.world_to_cam(v) if r.pose.frame == "world" else v
                 uv = camera_model.project_cam(xc) * scale
-                _shade_mesh(small, uv, xc[:, 2], np.asarray(body.faces))
+                draw_mesh(small, xc, uv, faces)
                 meshes += 1
             kp = r.keypoints.get(view)
             if kp is not None:
