@@ -22,7 +22,7 @@ pytestmark = pytest.mark.torch
 
 # a few very small steps: these tests are about the plumbing, not the fit
 TINY = {"iters": 6, "n_rays": 48, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 3,
-        "pose_start": 2, "pose_gate_psnr": 0.0, "eval_images": 1}
+        "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
 
 
 @pytest.fixture(scope="module")

@@ -27,8 +27,13 @@ class ANeRFMLP(nn.Module):
     after layer ``skip``; density = ReLU(linear + noise); colour =
     128-wide layer on [feature, ray encoding, code] → 3 (sigmoid)."""
 
-    def __init__(self, d_point: int, d_view: int, code_size: int, arch: str = "paper"):
+    def __init__(self, d_point: int, d_view: int, code_size: int, arch: str = "paper", density_scale: float = 1.0,
+                 density_act: str = "relu"):
         super().__init__()
+        self.density_scale = density_scale
+        if density_act not in ("relu", "softplus"):
+            raise ValueError(f"density_act must be relu or softplus, got {density_act!r}")
+        self.density_act = density_act
         if arch not in ARCHITECTURES:
             raise ValueError(f"unknown A-NeRF architecture {arch!r} (one of {sorted(ARCHITECTURES)})")
         depth, width, skip, cwidth = ARCHITECTURES[arch]
@@ -67,7 +72,12 @@ class ANeRFMLP(nn.Module):
         raw = self.sigma(x).squeeze(-1)
         if noise_std > 0:
             raw = raw + noise_std * torch.randn(raw.shape, generator=generator, device=raw.device, dtype=raw.dtype)
-        sigma = torch.relu(raw)
+        # density_scale multiplies the ReLU output: 1 is the paper; a larger value
+        # lets a short schedule reach opaque densities (σδ ≫ 1 at δ ≈ 2 cm) sooner
+        # softplus(raw − 1) never stops passing gradient (a ReLU density that starts
+        # negative everywhere can die on a short schedule)
+        act = torch.relu(raw) if self.density_act == "relu" else torch.nn.functional.softplus(raw - 1.0)
+        sigma = act * self.density_scale
         R, S, J = h.shape
         Wv = self.colour_view.weight.reshape(-1, J, gamma_d.shape[-1])  # (cw, J, E)
         per_ray = torch.einsum("rje,cje->rjc", gamma_d, Wv)  # (R, J, cw)

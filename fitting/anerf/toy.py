@@ -149,8 +149,9 @@ def smooth_background(size_wh, seed: int) -> np.ndarray:
 
 def make_toy_scene(n_frames: int = 6, n_cameras: int = 3, size_wh=(48, 48), rot_noise_rad: float = 0.12,
                    trans_noise_m: float = 0.03, noisy_joints=(1, 2, 4, 5, 16, 17, 18, 19), seed: int = 0,
-                   rest: np.ndarray | None = None):
-    """(scene, true_pose_aa, true_trans): the realtime estimate is the truth plus noise."""
+                   rest: np.ndarray | None = None, noisy_frames=None):
+    """(scene, true_pose_aa, true_trans): the realtime estimate is the truth plus noise
+    (on every frame, or only on ``noisy_frames``)."""
     from mocapd.fitting.anerf.scene import RefineScene
 
     rng = np.random.default_rng(seed)
@@ -174,6 +175,9 @@ def make_toy_scene(n_frames: int = 6, n_cameras: int = 3, size_wh=(48, 48), rot_
     Rn = rotvec_to_rotmat_np(noise) @ rotvec_to_rotmat_np(pose[:, list(noisy_joints)])
     noisy[:, list(noisy_joints)] = rotmat_to_rotvec_np(Rn)
     trans_n = trans + rng.normal(0, trans_noise_m, trans.shape)
+    if noisy_frames is not None:
+        keep = np.setdiff1d(np.arange(n_frames), np.asarray(noisy_frames, int))
+        noisy[keep], trans_n[keep] = pose[keep], trans[keep]
     scene = RefineScene(
         images=imgs, masks=masks, valid=np.ones((n_frames, n_cameras), bool), cameras=cams, background=bgs,
         pose_aa=noisy, trans=trans_n, betas=np.zeros((n_frames, 10)), scale=scale,

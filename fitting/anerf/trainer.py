@@ -8,8 +8,9 @@ bit (all randomness comes from one saved ``torch.Generator``).
 Poses: a 6D rotation per joint and a root translation per frame, bone lengths
 from each frame's rest joints (the body model with that frame's betas and
 scale). They have their own Adam and schedule, and a gate: they move only from
-``pose_start`` on and once the photometric fit reaches ``pose_gate_psnr``; a
-pose pulled by a half-learnt body would chase the body's errors.
+``pose_start`` on and once the photometric PSNR beats the background-only PSNR
+by ``pose_gate_psnr`` dB; a pose pulled by a half-learnt body would chase the
+body's errors.
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ class TrainSettings:
     lr: float = 5e-4
     lr_decay_steps: float = 500_000
     pose_lr: float = 5e-4
+    trans_lr: float | None = None
     pose_step_every: int = 1
     pose_start: int = 200
     pose_gate_psnr: float = 0.0
@@ -63,6 +65,9 @@ class TrainSettings:
     ray_freqs: int = 4
     code_size: int = 16
     density_noise: float = 1.0
+    density_scale: float = 1.0
+    density_act: str = "relu"
+    w_mask: float = 0.0
     pose_eps: float = 0.01
     w_pose_reg: float = 2.0
     w_smooth: float = 0.05
@@ -78,12 +83,12 @@ class TrainSettings:
 # presets: "cpu" runs the mechanics at tiny resolution; "gpu" is sized for
 # ≤ 8 min on one H100 (not measured here: no GPU in the build session).
 PRESETS: dict[str, dict] = {
-    "cpu": dict(arch="tiny", iters=800, n_rays=384, n_coarse=32, n_fine=16, lr=2e-3, lr_decay_steps=2000,
-                pose_lr=3e-3, pose_start=300, pose_gate_psnr=18.0, density_noise=0.5, ckpt_every=100,
-                render_every=200, max_side=96),
-    "gpu": dict(arch="paper", iters=8000, n_rays=2048, n_coarse=64, n_fine=16, lr=5e-4, lr_decay_steps=20000,
-                pose_lr=1e-3, pose_start=2000, pose_gate_psnr=20.0, density_noise=1.0, ckpt_every=500,
-                render_every=1000, max_side=540),
+    "cpu": dict(arch="tiny", iters=800, n_rays=256, n_coarse=24, n_fine=8, lr=5e-3, lr_decay_steps=2000,
+                pose_lr=1e-3, trans_lr=5e-3, pose_step_every=5, pose_start=300, pose_gate_psnr=0.5, density_noise=0.5, density_act="softplus",
+                density_scale=10.0, w_mask=0.5, ckpt_every=100, render_every=200, max_side=96),
+    "gpu": dict(arch="paper", iters=6000, n_rays=2048, n_coarse=64, n_fine=16, lr=5e-4, lr_decay_steps=20000,
+                pose_lr=5e-4, trans_lr=2e-3, pose_step_every=5, pose_start=1500, pose_gate_psnr=3.0, density_noise=1.0, density_act="softplus",
+                density_scale=10.0, w_mask=0.5, ckpt_every=500, render_every=1000, max_side=480),
 }
 
 
@@ -142,7 +147,11 @@ class ANeRFTrainer:
         self.dirs = torch.as_tensor(np.stack(dirs), dtype=torch.float32, device=dev)
         m = np.stack([dilate(scene.masks[f], s.mask_dilate_px) for f in range(F)]) & scene.valid[:, :, None, None]
         self.sample_mask = m
+        self.person = torch.as_tensor(scene.masks & scene.valid[:, :, None, None], device=dev)
         self.pix = torch.as_tensor(np.flatnonzero(m.reshape(-1)), device=dev)
+        # PSNR of the background alone over the sampled pixels: the pose gate's baseline
+        diff = scene.images[m].astype(np.float64) - np.broadcast_to(scene.background[None], scene.images.shape)[m]
+        self.bg_psnr = psnr(float(((diff / 255.0) ** 2).mean())) if diff.size else 0.0
         if self.pix.numel() == 0:
             from mocapd.daemon.errors import RecordingError
 
@@ -159,8 +168,9 @@ class ANeRFTrainer:
         self.up = up / up.norm().clamp(min=1e-6)
         # ---- model
         self.enc = SkeletonEncoder(24, s.dist_freqs, s.ray_freqs, s.cutoff_t_m)
-        self.coarse = ANeRFMLP(self.enc.d_point, self.enc.d_view, s.code_size, s.arch).to(dev)
-        self.fine = ANeRFMLP(self.enc.d_point, self.enc.d_view, s.code_size, s.arch).to(dev) if s.n_fine > 0 else None
+        mk = lambda: ANeRFMLP(self.enc.d_point, self.enc.d_view, s.code_size, s.arch, s.density_scale, s.density_act).to(dev)  # noqa: E731
+        self.coarse = mk()
+        self.fine = mk() if s.n_fine > 0 else None
         self.codes = nn.Embedding(F * C, s.code_size).to(dev)
         nn.init.xavier_uniform_(self.codes.weight) if s.code_size > 0 else None
         self.rot6d = nn.Parameter(self.rot6d_init.clone())
@@ -169,7 +179,8 @@ class ANeRFTrainer:
         if self.fine is not None:
             net_params += list(self.fine.parameters())
         self.opt_net = torch.optim.Adam(net_params, lr=s.lr)
-        self.opt_pose = torch.optim.Adam([self.rot6d, self.trans], lr=s.pose_lr)
+        self.opt_pose = torch.optim.Adam([{"params": [self.rot6d], "lr": s.pose_lr},
+                                          {"params": [self.trans], "lr": s.trans_lr or s.pose_lr}])
         self.gen = torch.Generator(device=dev)
         self.gen.manual_seed(s.seed)
         self.step = 0
@@ -240,12 +251,18 @@ class ANeRFTrainer:
         cyl = self._cylinder(J)
         tau = tau_schedule(self.step, s.tau_start, s.tau_max, s.tau_decade_steps)
         code = self.codes(f * C + c) if s.code_size > 0 else None
-        col_c, col_f, _ = self._render_rays(o, d, f, bg, J, Rg, cyl, code, tau, train=True)
+        col_c, col_f, acc = self._render_rays(o, d, f, bg, J, Rg, cyl, code, tau, train=True)
         photo = photometric_l1(col_c, target)
         main = col_f if col_f is not None else col_c
         if col_f is not None:
             photo = photo + photometric_l1(col_f, target)
         loss = photo
+        # optional bootstrap (not in A-NeRF): opacity towards the person mask, fading
+        # out linearly until the poses are released, so pose refinement stays photometric
+        wm = s.w_mask * max(0.0, 1.0 - self.step / max(1, s.pose_start))
+        if wm > 0 and not active:
+            m_t = self.person[f, c, y, x].float()
+            loss = loss + wm * torch.nn.functional.binary_cross_entropy(acc.clamp(1e-4, 1 - 1e-4), m_t)
         reg = torch.zeros((), device=self.dev)
         smooth = torch.zeros((), device=self.dev)
         if active:
@@ -265,9 +282,11 @@ class ANeRFTrainer:
         p = psnr(mse)
         self.ema_psnr = p if self.step == 0 else 0.95 * self.ema_psnr + 0.05 * p
         self.step += 1
-        if self.pose_active_from is None and self.step >= s.pose_start and self.ema_psnr >= s.pose_gate_psnr:
+        if self.pose_active_from is None and self.step >= s.pose_start and \
+                self.ema_psnr >= self.bg_psnr + s.pose_gate_psnr:
             self.pose_active_from = self.step
-            log.info("poses released at step %d (photometric PSNR %.1f dB)", self.step, self.ema_psnr)
+            log.info("poses released at step %d (photometric PSNR %.1f dB, background alone %.1f dB)",
+                     self.step, self.ema_psnr, self.bg_psnr)
         rec = {"loss": float(loss.detach()), "photo": float(photo.detach()), "psnr": p, "reg": float(reg.detach()),
                "smooth": float(smooth.detach()),
                "tau": tau, "lr": lr}

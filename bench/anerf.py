@@ -1,0 +1,246 @@
+"""A-NeRF refinement benchmark: time, PSNR and PA-MPJPE / held-out reprojection change.
+
+    python bench/anerf.py --preset cpu            # slow but runs anywhere (tiny images)
+    python bench/anerf.py --preset gpu            # sized for <= 8 min on one H100-class GPU
+    python bench/anerf.py --only synthetic|demo   # one part
+
+Synthetic: the open body rendered by the synthetic camera source (per-part
+vertex colours) from one and from several cameras; the realtime estimate is
+the truth plus noise like the realtime path's (per-joint rotation jitter and
+root translation error); refined poses are scored by PA-MPJPE (24 SMPL joints,
+Procrustes with scale per frame) against the truth. Goal: >= 10 % lower.
+
+Demo: the Pose2Sim demo recorded through the realtime path (``mocapd demo
+--multiview``), refined on three views; the refined keypoints are projected
+into the fourth (held-out) view and compared with that view's 2D keypoints.
+
+Writes ``out/bench_anerf/<preset>/results.json`` and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+PRESETS = {
+    "cpu": {
+        "synthetic": {"frames": 6, "size": 64, "views": [1, 3], "iters": 700},
+        "demo": {"frames": 12, "max_side": 128, "iters": 700},
+        "train": {"n_rays": 256, "n_coarse": 24, "n_fine": 8, "pose_start": 300, "render_every": 0, "ckpt_every": 100},
+    },
+    "gpu": {
+        "synthetic": {"frames": 30, "size": 256, "views": [1, 4], "iters": 3000},
+        "demo": {"frames": 100, "max_side": 480, "iters": 3000},
+        "train": {"pose_start": 1000, "render_every": 1000, "ckpt_every": 500},
+    },
+}
+
+
+def pa_mpjpe_mm(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Mean per-joint error after per-frame Procrustes alignment with scale (mm). pred, gt (F, J, 3)."""
+    errs = []
+    for p, g in zip(pred, gt):
+        mp, mg = p.mean(0), g.mean(0)
+        P, G = p - mp, g - mg
+        U, S, Vt = np.linalg.svd(P.T @ G)
+        d = np.sign(np.linalg.det(U @ Vt))
+        D = np.diag([1.0, 1.0, d])
+        R = U @ D @ Vt
+        s = (S * np.diag(D)).sum() / (P * P).sum()
+        errs.append(np.linalg.norm(s * P @ R - G, axis=-1).mean())
+    return float(np.mean(errs) * 1000)
+
+
+def mpjpe_mm(pred, gt) -> float:
+    return float(np.linalg.norm(pred - gt, axis=-1).mean() * 1000)
+
+
+# ------------------------------------------------------------------ synthetic
+def synthetic_scene(n_frames: int, n_views: int, size: int, seed: int = 0, rot_noise: float = 0.08,
+                    trans_noise: float = 0.02):
+    """(scene, true joints) from the synthetic camera source rendering the open body."""
+    from mocapd.daemon.config import CameraConfig
+    from mocapd.drivers.cameras.synthetic import SyntheticCamera, load_body
+    from mocapd.fitting.anerf.fk import rotmat_to_rotvec_np, rotvec_to_rotmat_np
+    from mocapd.fitting.anerf.scene import RefineScene, estimate_background
+
+    body = load_body("open")
+    imgs, masks, cams, gts = [], [], [], None
+    for v in range(n_views):
+        cfg = CameraConfig(name=f"syn{v}", kind="synthetic", width=size, height=size, fps=30.0, seed=seed,
+                           orbit_deg=360.0 * v / max(n_views, 1) + 20.0, distance_m=3.2, hfov_deg=45.0,
+                           realtime=False)
+        src = SyntheticCamera(cfg, body=body)
+        src.open()
+        fr = [src.read(5.0) for _ in range(n_frames)]
+        src.close()
+        imgs.append(np.stack([f.image_bgr[..., ::-1] for f in fr]))
+        masks.append(np.stack([f.meta["gt"]["mask"] for f in fr]))
+        cams.append(src.camera_model)
+        if gts is None:
+            gts = [f.meta["gt"] for f in fr]
+    images = np.stack(imgs, 1)
+    mk = np.stack(masks, 1)
+    bg = np.stack([estimate_background(images[:, c], mk[:, c]) for c in range(n_views)])
+    pose = np.stack([g["pose_aa"] for g in gts])
+    trans = np.stack([g["trans_m"] for g in gts])
+    rng = np.random.default_rng(seed + 1)
+    noise = rng.normal(0, rot_noise, pose.shape)
+    noise[:, 0] = 0
+    noisy = rotmat_to_rotvec_np(rotvec_to_rotmat_np(noise) @ rotvec_to_rotmat_np(pose))
+    noisy_trans = trans + rng.normal(0, trans_noise, trans.shape)
+    betas = np.zeros((n_frames, 10))
+    scene = RefineScene(
+        images=images, masks=mk, valid=np.ones(images.shape[:2], bool), cameras=cams, background=bg,
+        pose_aa=noisy, trans=noisy_trans, betas=betas, scale=np.ones(n_frames),
+        rest_joints=np.stack([body.rest_joints(b) for b in betas]),
+        timestamps_ns=(np.arange(n_frames) * 1e9 / 30).astype(np.int64), parents=np.asarray(body.parents),
+        fps=30.0, gt_joints=np.stack([g["joints_world"] for g in gts]), meta={"source": "synthetic open body"},
+    )
+    return scene, body
+
+
+def run_synthetic(preset: str, out: Path, device: str) -> list[dict]:
+    from mocapd.fitting.anerf.trainer import ANeRFTrainer, PRESETS as TP, TrainSettings
+
+    P = PRESETS[preset]
+    rows = []
+    for views in P["synthetic"]["views"]:
+        scene, _ = synthetic_scene(P["synthetic"]["frames"], views, P["synthetic"]["size"])
+        kw = dict(TP[preset])
+        kw.pop("max_side")
+        kw.update(P["train"], iters=P["synthetic"]["iters"])
+        s = TrainSettings(**kw)
+        d = out / f"synthetic_{views}view"
+        for f in d.glob("checkpoint.pt"):
+            f.unlink()
+        tr = ANeRFTrainer(scene, s, d, device=device)
+        J0 = tr.refined()["joints"]
+        t0 = time.perf_counter()
+        rep = tr.train(show_progress=sys.stderr.isatty())
+        dt = time.perf_counter() - t0
+        J1 = tr.refined()["joints"]
+        gt = scene.gt_joints
+        b, a = pa_mpjpe_mm(J0, gt), pa_mpjpe_mm(J1, gt)
+        rows.append({"case": f"synthetic {views} view(s)", "frames": scene.n_frames, "size": scene.hw,
+                     "iters": s.iters, "time_s": dt, "psnr_box_db": rep["psnr_box_db"],
+                     "pa_mpjpe_before_mm": b, "pa_mpjpe_after_mm": a, "gain_pct": 100 * (b - a) / b,
+                     "mpjpe_before_mm": mpjpe_mm(J0, gt), "mpjpe_after_mm": mpjpe_mm(J1, gt),
+                     "pose_active_from": rep["pose_active_from"]})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+# ------------------------------------------------------------------ demo
+def demo_recording(out: Path, frames: int) -> Path:
+    """The Pose2Sim demo through the realtime path (mocapd demo --multiview), cached in out/."""
+    rec = out / "demo_rt" / "demo.mcap"
+    if not rec.exists():
+        subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "demo", "--multiview", "--out",
+                        str(rec.parent), "--no-preview", "--no-video", "--max-frames", str(frames)], check=True)
+    return rec
+
+
+def run_demo(preset: str, out: Path, device: str, recording: Path | None = None) -> dict:
+    from mocapd.daemon.config import RefineConfig
+    from mocapd.drivers.recording import read_recording
+    from mocapd.fitting import load_body_model
+    from mocapd.fitting.anerf.job import scene_from_recording
+    from mocapd.fitting.anerf.trainer import ANeRFTrainer, settings_from_config
+
+    P = PRESETS[preset]
+    rec_path = recording or demo_recording(out, P["demo"]["frames"])
+    rec = read_recording(rec_path)
+    names = rec.cameras
+    held = names[-1]
+    body = load_body_model("open")
+    cfg = RefineConfig(preset=preset, device=device)
+    s, max_side = settings_from_config(cfg, **P["train"], iters=P["demo"]["iters"], max_side=P["demo"]["max_side"])
+    scene = scene_from_recording(rec_path, cfg, max_side, body=body, max_frames=P["demo"]["frames"],
+                                 cameras=[n for n in names if n != held])
+    d = out / "demo"
+    for f in d.glob("checkpoint.pt"):
+        f.unlink()
+    tr = ANeRFTrainer(scene, s, d, device=device)
+    t0 = time.perf_counter()
+    rep = tr.train(show_progress=sys.stderr.isatty())
+    dt = time.perf_counter() - t0
+    r = tr.refined()
+    cam = rec.calibration[held]
+    kps = {k.timestamp_ns: k for k in rec.keypoints.get(held, [])}
+    kts = np.array(sorted(kps))
+
+    def reproj(pose_aa, trans):
+        errs = []
+        for f in range(scene.n_frames):
+            t = scene.timestamps_ns[f]
+            i = int(np.argmin(np.abs(kts - t)))
+            if abs(int(kts[i]) - int(t)) > 20e6:
+                continue
+            kp = kps[int(kts[i])]
+            X = body.keypoints(pose_aa[f].reshape(72), scene.betas[f], trans[f][None], scene.scale[f])[0]
+            uv = cam.project(X)
+            ok = kp.conf > 0.5
+            errs.append(np.linalg.norm(uv[ok] - kp.uv_px[ok], axis=-1))
+        e = np.concatenate(errs)
+        return float(np.mean(e)), float(np.median(e))
+
+    b_mean, b_med = reproj(scene.pose_aa, scene.trans)
+    a_mean, a_med = reproj(r["pose_aa"], r["trans"])
+    row = {"case": f"Pose2Sim demo, held-out {held}", "frames": scene.n_frames, "size": scene.hw,
+           "iters": s.iters, "time_s": dt, "psnr_box_db": rep["psnr_box_db"],
+           "heldout_px_before": b_mean, "heldout_px_after": a_mean,
+           "heldout_median_px_before": b_med, "heldout_median_px_after": a_med,
+           "pose_change_mm": rep["pose_change"]["mean_joint_mm"], "pose_active_from": rep["pose_active_from"]}
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    ap.add_argument("--only", choices=("synthetic", "demo"), default=None)
+    ap.add_argument("--device", default="auto")
+    ap.add_argument("--out", default=str(ROOT / "out" / "bench_anerf"))
+    ap.add_argument("--demo-recording", default=None, help="use this realtime recording of the demo")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    import torch
+
+    from mocapd.fitting.anerf.trainer import pick_device
+
+    dev = str(pick_device(args.device))
+    if dev == "cpu":
+        torch.set_num_threads(1)
+    out = Path(args.out) / args.preset
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    t0 = time.perf_counter()
+    if args.only in (None, "synthetic"):
+        rows += run_synthetic(args.preset, out, dev)
+    if args.only in (None, "demo"):
+        rows.append(run_demo(args.preset, out, dev, Path(args.demo_recording) if args.demo_recording else None))
+    res = {"preset": args.preset, "device": dev, "total_s": time.perf_counter() - t0, "rows": rows}
+    (out / "results.json").write_text(json.dumps(res, indent=2))
+    print(f"\nA-NeRF bench ({args.preset}, {dev}, {res['total_s']:.0f} s)")
+    for r in rows:
+        if "pa_mpjpe_before_mm" in r:
+            print(f"  {r['case']:<34} PA-MPJPE {r['pa_mpjpe_before_mm']:6.1f} -> {r['pa_mpjpe_after_mm']:6.1f} mm "
+                  f"({r['gain_pct']:+.1f} %), PSNR {r['psnr_box_db']:.1f} dB, {r['time_s']:.0f} s")
+        else:
+            print(f"  {r['case']:<34} held-out reprojection {r['heldout_px_before']:6.1f} -> "
+                  f"{r['heldout_px_after']:6.1f} px, PSNR {r['psnr_box_db']:.1f} dB, {r['time_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
