@@ -39,6 +39,7 @@ def main(argv=None) -> int:
     from mocapd.daemon.config import ModelConfig
     from mocapd.daemon.datasets import pose2sim_demo
     from mocapd.daemon.errors import DatasetUnavailable
+    from mocapd.drivers.cameras.cv2_capture import VideoReader
     from mocapd.drivers.frame import Frame
     from mocapd.fitting.detector import BlazePoseDetector
     from mocapd.fitting.lifting import lift
@@ -57,11 +58,8 @@ def main(argv=None) -> int:
     n = found = 0
     for v in args.views:
         det = PersonKeypointDetector(cfg, with_mask=not args.no_mask)
-        cap = cv2.VideoCapture(str(demo / "videos" / f"{v}.mp4"))
-        i = 0
-        while not args.frames or i < args.frames:
-            ok, img = cap.read()
-            if not ok:
+        for i, _, img in VideoReader(demo / "videos" / f"{v}.mp4"):
+            if args.frames and i >= args.frames:
                 break
             t0 = time.perf_counter()
             c0 = time.process_time()
@@ -75,14 +73,11 @@ def main(argv=None) -> int:
                 for s in STEPS:
                     rows[s].append(k3.timings_ms.get(s, 0.0))
                 totals.append(tt)
-            i += 1
-        cap.release()
     # the detector on its own (it runs only on start / loss in the loop above)
     dcfg = det.spec.extra["detector"]
     d = BlazePoseDetector(det.spec.path.parent / dcfg["file"], dcfg, args.threads)
-    cap = cv2.VideoCapture(str(demo / "videos" / f"{args.views[0]}.mp4"))
-    ok, img = cap.read()
-    cap.release()
+    with VideoReader(demo / "videos" / f"{args.views[0]}.mp4") as r:
+        _, _, img = r.read()
     d.detect(img)
     dt = []
     for _ in range(20):

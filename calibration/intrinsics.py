@@ -23,11 +23,12 @@ import numpy as np
 
 from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.errors import MocapError
+from mocapd.drivers.cameras import cv2_capture
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp"}
-VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v"}
+IMAGE_SUFFIXES = set(cv2_capture.IMAGE_SUFFIXES)
+VIDEO_SUFFIXES = set(cv2_capture.VIDEO_SUFFIXES)
 _SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
 
 
@@ -245,27 +246,15 @@ def iter_images(sources: Sequence[str | Path], every_s: float = 0.5, max_video_f
 
 
 def _iter_video(path: Path, every_s: float, max_frames: int):
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        raise CalibrationError(f"cannot open video {path}")
-    try:
-        fps = cap.get(cv2.CAP_PROP_FPS) or 30.0
-        n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
-        step = max(1, round(every_s * fps))
-        if n > 0 and n / step > max_frames:
-            step = math.ceil(n / max_frames)
-        i = 0
-        while True:
-            ok = cap.grab()
-            if not ok:
-                break
-            if i % step == 0:
-                ok, frame = cap.retrieve()
-                if ok:
-                    yield f"{path}#{i}", frame
-            i += 1
-    finally:
-        cap.release()
+    """Every ``every_s`` seconds of the video, at most ``max_frames`` frames (the others are
+    grabbed, not decoded). Raises DeviceNotAvailable when the video does not open."""
+    reader = cv2_capture.VideoReader(path)
+    step = max(1, round(every_s * reader.fps))
+    if reader.frame_count and reader.frame_count / step > max_frames:
+        step = math.ceil(reader.frame_count / max_frames)
+    reader.every = step
+    for i, _, frame in reader:
+        yield f"{path}#{i}", frame
 
 
 def _progress(it: Iterable, total: int | None, desc: str, enabled: bool):

@@ -22,7 +22,6 @@ import numpy as np
 from mocapd.fitting.types import HALPE_26, HALPE_BONES, N_KP
 
 log = logging.getLogger(__name__)
-IMAGE_EXT = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff"}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -56,45 +55,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _frames(path: Path, fps: float):
-    """Yield (index, timestamp_ns, image_bgr) from a video or an image folder."""
+    """Yield (index, timestamp_ns, image_bgr) from a video or an image folder (images at ``fps``)."""
     import cv2
 
+    from mocapd.drivers.cameras.cv2_capture import VideoReader, list_images
+
     if path.is_dir():
-        files = sorted(f for f in path.iterdir() if f.suffix.lower() in IMAGE_EXT)
-        for i, f in enumerate(files):
+        for i, f in enumerate(list_images(path)):
             img = cv2.imread(str(f), cv2.IMREAD_COLOR)
             if img is None:
                 log.warning("skipping unreadable image %s", f)
                 continue
             yield i, int(round(i * 1e9 / fps)), img
         return
-    cap = cv2.VideoCapture(str(path))
-    if not cap.isOpened():
-        from mocapd.daemon.errors import DeviceNotAvailable
-
-        raise DeviceNotAvailable(f"cannot open video {path}")
-    vfps = cap.get(cv2.CAP_PROP_FPS) or fps
-    i = 0
-    try:
-        while True:
-            ok, img = cap.read()
-            if not ok:
-                break
-            yield i, int(round(i * 1e9 / vfps)), img
-            i += 1
-    finally:
-        cap.release()
+    yield from VideoReader(path, default_fps=fps)
 
 
 def video_fps(path: Path, default: float) -> float:
-    import cv2
+    """The frame rate of a video (``default`` for an image folder or an unknown rate)."""
+    from mocapd.drivers.cameras.cv2_capture import VideoReader
 
     if path.is_dir():
         return default
-    cap = cv2.VideoCapture(str(path))
-    f = cap.get(cv2.CAP_PROP_FPS) or default
-    cap.release()
-    return float(f)
+    with VideoReader(path, default_fps=default) as r:
+        return r.fps
 
 
 def draw_skeleton(

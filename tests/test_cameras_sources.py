@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from mocapd.daemon.config import CameraConfig
+from mocapd.daemon.errors import DeviceIOError
 from mocapd.drivers.cameras import open_camera
 from mocapd.drivers.cameras.raster import rasterize, winding_sign
 from mocapd.drivers.cameras.synthetic import motion
@@ -252,3 +253,38 @@ def test_shipped_keypoint_model_sees_the_synthetic_body():
     e = np.concatenate(errs)
     assert found == 8 and len(e) > 50
     assert np.median(e) < 8.0                                  # ~290 px tall body; measured ~3 px
+
+
+# ------------------------------------------------------------- video reader
+def test_video_reader_every_nth_frame_and_clear_errors(tmp_path):
+    """The one frame-by-frame video reader (camera source, calibration, keypoints verb)."""
+    import cv2
+
+    from mocapd.daemon.errors import DeviceNotAvailable
+    from mocapd.drivers.cameras.cv2_capture import VideoReader, list_images
+
+    path = tmp_path / "v.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (64, 48))
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write video")
+    for i in range(10):
+        vw.write(np.full((48, 64, 3), 20 * i, np.uint8))
+    vw.release()
+    with VideoReader(path) as r:
+        assert r.fps == pytest.approx(20.0) and r.frame_count == 10
+        rows = list(r)
+    assert [i for i, _, _ in rows] == list(range(10))
+    assert [t for _, t, _ in rows] == [round(i * 1e9 / 20) for i in range(10)]
+    # every 3rd frame: the same frames (by content), the others are only grabbed
+    thirds = list(VideoReader(path, every=3))
+    assert [i for i, _, _ in thirds] == [0, 3, 6, 9]
+    for (_, t, img), (_, t_all, img_all) in zip(thirds, rows[::3], strict=True):
+        assert t == t_all and abs(int(img.mean()) - int(img_all.mean())) <= 2
+    with pytest.raises(DeviceNotAvailable, match="missing.mp4"):
+        VideoReader(tmp_path / "missing.mp4")
+    (tmp_path / "junk.mp4").write_bytes(b"not a video" * 100)
+    with pytest.raises((DeviceNotAvailable, DeviceIOError), match="junk.mp4"):
+        list(VideoReader(tmp_path / "junk.mp4"))
+    for name in ("b.PNG", "a.jpg", "c.txt"):
+        (tmp_path / name).write_bytes(b"")
+    assert [p.name for p in list_images(tmp_path)] == ["a.jpg", "b.PNG"]

@@ -32,17 +32,12 @@ AGREEMENT_BOUND_PX = 15.0
 
 def _frames(video, n: int | None = None):
     """Yield the frames of a video (the first ``n``), one at a time."""
-    cap = cv2.VideoCapture(str(video))
-    i = 0
-    try:
-        while n is None or i < n:
-            ok, img = cap.read()
-            if not ok:
-                break
-            yield img
-            i += 1
-    finally:
-        cap.release()
+    from mocapd.drivers.cameras.cv2_capture import VideoReader
+
+    for i, _, img in VideoReader(video):
+        if n is not None and i >= n:
+            break
+        yield img
 
 
 def _read(video, n: int):

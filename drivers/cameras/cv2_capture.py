@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -44,6 +45,13 @@ class Capture:
             img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
         ts = self._cap.get(cv2.CAP_PROP_POS_MSEC)
         return img, (float(ts) if ts and ts > 0 else None), t_ns
+
+    def grab(self) -> bool:
+        """Advance one frame without decoding it (False at the end)."""
+        try:
+            return bool(self._cap.grab())
+        except cv2.error:
+            return False
 
     def get(self, prop: int) -> float:
         return float(self._cap.get(prop))
@@ -107,3 +115,78 @@ def open_file(path: str | Path) -> Capture:
         cap.release()
         raise DeviceNotAvailable(f"video {p}: cannot be decoded")
     return Capture(cap, f"video {p.name}")
+
+
+#: the image suffixes read from a folder (name order), shared by every folder reader
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+#: the suffixes taken for video files where a path may be either
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+
+
+def list_images(folder: str | Path) -> list[Path]:
+    """The image files of ``folder`` in name order (:data:`IMAGE_SUFFIXES`)."""
+    return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+class VideoReader:
+    """Frame by frame through one video file: ``read() -> (index, pts_ns, image_bgr)`` or
+    None at the end; iterating yields the same. ``pts_ns`` is the container's own frame
+    time (right for variable-rate files) while it moves forward, else ``index / fps``.
+    ``every`` > 1 decodes only every ``every``-th frame (the others are grabbed).
+
+    Opening raises DeviceNotAvailable (no such file, not decodable); a file whose first
+    frame does not decode raises DeviceIOError; a failed read later is the end."""
+
+    def __init__(self, path: str | Path, default_fps: float = 30.0, every: int = 1):
+        self.path = Path(path)
+        self.capture = open_file(self.path)
+        fps = self.capture.get(cv2.CAP_PROP_FPS)
+        self.fps = float(fps) if fps and 0 < fps < 1000 else float(default_fps)
+        n = int(self.capture.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.frame_count: int | None = n if n > 0 else None
+        self.every = max(1, int(every))
+        self.index = 0  # index of the next frame
+        self._last_pts = -1
+
+    def read(self) -> tuple[int, int, np.ndarray] | None:
+        if self.capture is None:
+            raise DeviceIOError(f"video {self.path}: closed")
+        while self.index % self.every:
+            if not self.capture.grab():
+                return None
+            self.index += 1
+        try:
+            img, pos_ms, _ = self.capture.read()
+        except DeviceIOError as e:
+            if self.index == 0:
+                raise DeviceIOError(f"video {self.path}: no decodable frame") from e
+            return None
+        i = self.index
+        self.index += 1
+        pts = int(round(i * 1e9 / self.fps))
+        if pos_ms is not None:
+            t = int(round(pos_ms * 1e6))
+            if self._last_pts < t < pts + 10_000_000_000:
+                pts = t
+        if i:
+            pts = max(pts, self._last_pts + 1)
+        self._last_pts = pts
+        return i, pts, img
+
+    def __iter__(self) -> Iterator[tuple[int, int, np.ndarray]]:
+        try:
+            while (r := self.read()) is not None:
+                yield r
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        cap, self.capture = self.capture, None
+        if cap is not None:
+            cap.release()
+
+    def __enter__(self) -> VideoReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

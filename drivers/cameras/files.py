@@ -24,7 +24,7 @@ from mocapd.daemon.errors import DeviceIOError, DeviceNotAvailable
 from mocapd.drivers.cameras import cv2_capture
 from mocapd.drivers.cameras.base import CameraSource, EndOfStream, RawFrame
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+IMAGE_SUFFIXES = cv2_capture.IMAGE_SUFFIXES
 
 
 class _SharedEpoch:
@@ -125,55 +125,40 @@ class VideoFileCamera(_TimelineSource):
 
     def __init__(self, cfg, camera_model=None):
         super().__init__(cfg, camera_model)
-        self._cap: cv2_capture.Capture | None = None
-        self._index = 0
-        self._file_pts = -1
+        self._reader: cv2_capture.VideoReader | None = None
         self._fps = cfg.fps
         self.frame_count: int | None = None
 
     def _open_internal(self) -> None:
-        if self._cap is not None:
+        if self._reader is not None:
             return
-        self._cap = cv2_capture.open_file(self.cfg.path)
-        fps = self._cap.get(cv2.CAP_PROP_FPS)
-        self._fps = fps if fps and 0 < fps < 1000 else self.cfg.fps
-        n = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        self.frame_count = n if n > 0 else None
-        self._index = 0
-        self._file_pts = -1
+        self._reader = cv2_capture.VideoReader(self.cfg.path, default_fps=self.cfg.fps)
+        self._fps = self._reader.fps
+        self.frame_count = self._reader.frame_count
 
     def _frame_period_ns(self) -> int:
         return int(round(1e9 / self._fps))
 
     def _next_image(self):
-        if self._cap is None:
+        if self._reader is None:
             raise DeviceIOError(f"camera {self.name}: not open")
         try:
-            img, pos_ms, _ = self._cap.read()
+            r = self._reader.read()
         except DeviceIOError as e:
-            if self._index == 0:
-                raise DeviceIOError(f"camera {self.name}: {self.cfg.path} has no decodable frame") from e
-            raise EndOfStream() from None
-        i = self._index
-        self._index += 1
-        pts = int(round(i * 1e9 / self._fps))
-        if pos_ms is not None:
-            # the container's own frame time (right for variable-rate files), while it moves forward
-            t = int(round(pos_ms * 1e6))
-            if self._file_pts < t < pts + 10_000_000_000:
-                pts = t
-        pts = max(pts, self._file_pts + 1) if i else pts
-        self._file_pts = pts
-        return img, pts, {"index": i, "pos_ms": pos_ms}
+            raise DeviceIOError(f"camera {self.name}: {e}") from e
+        if r is None:
+            raise EndOfStream()
+        i, pts, img = r
+        return img, pts, {"index": i}
 
     def _rewind(self) -> None:
         self._close_internal()
         self._open_internal()
 
     def _close_internal(self) -> None:
-        cap, self._cap = self._cap, None
-        if cap is not None:
-            cap.release()
+        reader, self._reader = self._reader, None
+        if reader is not None:
+            reader.close()
 
 
 class ImageFolderCamera(_TimelineSource):
@@ -190,7 +175,7 @@ class ImageFolderCamera(_TimelineSource):
         folder = Path(self.cfg.path)
         if not folder.is_dir():
             raise DeviceNotAvailable(f"camera {self.name}: image folder {folder} does not exist")
-        self.files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        self.files = cv2_capture.list_images(folder)
         if not self.files:
             raise DeviceNotAvailable(f"camera {self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
 
