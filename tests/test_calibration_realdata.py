@@ -110,7 +110,7 @@ def test_triangulated_demo_person_has_human_geometry(pose2sim_demo, qca):
     """Keypoints of the shipped perception model in the 4 views, triangulated with the imported
     calibration, give a person of human size standing on the floor near the origin.
     Wrong conventions (axes, units, distortion scale) break this."""
-    import cv2
+    from mocapd.drivers.cameras.cv2_capture import VideoReader
 
     try:
         from mocapd.daemon.config import ModelConfig
@@ -129,14 +129,14 @@ def test_triangulated_demo_person_has_human_geometry(pose2sim_demo, qca):
     conf = np.zeros((4, n_frames, 26))
     for c, name in enumerate(cams):
         det.reset()
-        cap = cv2.VideoCapture(str(pose2sim_demo / "videos" / f"{name}.mp4"))
-        for i in range(n_frames):
-            ok, img = cap.read()
-            assert ok
-            k = det.process(Frame(name, img, i * 16_666_667, i))
-            if k is not None:
-                uv[c, i], conf[c, i] = k.uv_px, k.conf
-        cap.release()
+        with VideoReader(pose2sim_demo / "videos" / f"{name}.mp4") as video:
+            for i in range(n_frames):
+                r = video.read()
+                assert r is not None, f"{name}.mp4 ended at frame {i}"
+                _, ts, img = r
+                k = det.process(Frame(name, img, ts, i))
+                if k is not None:
+                    uv[c, i], conf[c, i] = k.uv_px, k.conf
     w = np.where(conf > 0.3, conf, 0.0).reshape(4, -1)
     xyz, c3, used = triangulate(list(cams.values()), uv.reshape(4, -1, 2), w)
     seen2 = (w > 0).sum(0) >= 2
