@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import sys
@@ -61,11 +62,24 @@ def _fake_chumpy():
     return pkg, mod
 
 
+@contextlib.contextmanager
+def _modules(mods: dict):
+    """Stand-in modules in sys.modules while pickling (the previous entries come back after)."""
+    saved = {k: sys.modules.get(k) for k in mods}
+    sys.modules.update(mods)
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                sys.modules.pop(k, None)
+            else:
+                sys.modules[k] = v
+
+
 def _write_pkl(path, arrays):
     pkg, mod = _fake_chumpy()
-    saved = {k: sys.modules.get(k) for k in ("chumpy", "chumpy.ch")}
-    sys.modules["chumpy"], sys.modules["chumpy.ch"] = pkg, mod
-    try:
+    with _modules({"chumpy": pkg, "chumpy.ch": mod}):
         d = dict(arrays)
         for k in ("v_template", "shapedirs", "weights"):
             d[k] = mod.Ch(d[k])
@@ -75,12 +89,6 @@ def _write_pkl(path, arrays):
         d["bs_type"] = "lrotmin"
         with open(path, "wb") as f:
             pickle.dump(d, f, protocol=2)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                sys.modules.pop(k, None)
-            else:
-                sys.modules[k] = v
 
 
 def test_load_smpl_npz(tmp_path, smpl_arrays):
@@ -159,19 +167,11 @@ def test_chumpy_operator_nodes_are_refused(tmp_path, smpl_arrays):
     Select.__module__, Select.__qualname__ = "chumpy.reordering", "Select"
     reord = types.ModuleType("chumpy.reordering")
     reord.Select = Select
-    saved = {k: sys.modules.get(k) for k in ("chumpy", "chumpy.ch", "chumpy.reordering")}
-    sys.modules.update({"chumpy": pkg, "chumpy.ch": mod, "chumpy.reordering": reord})
-    try:
+    with _modules({"chumpy": pkg, "chumpy.ch": mod, "chumpy.reordering": reord}):
         d = dict(smpl_arrays, shapedirs=Select(mod.Ch(smpl_arrays["shapedirs"])))
         del d["posedirs"]
         path = tmp_path / "op.pkl"
         with open(path, "wb") as f:
             pickle.dump(d, f, protocol=2)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                sys.modules.pop(k, None)
-            else:
-                sys.modules[k] = v
     with pytest.raises(ModelError, match="not a plain Ch"):
         load_body_model(path)
