@@ -662,6 +662,7 @@ class Pipeline:
         if c.recording.enabled or self.recording_path is not None:
             self._start_recorder()
         self._dispatch.start()
+        self._warm_up()
         for w in self.workers.values():
             w.prepare()
         for w in self.workers.values():
@@ -675,6 +676,19 @@ class Pipeline:
                  "multi-view (triangulation)" if self.multiview else "single view (lifting)", len(self._sinks),
                  ", lossless" if self.lossless else "")
         return self
+
+    def _warm_up(self) -> None:
+        """One lifting call before the first frame (it loads its reference body lazily,
+        which would otherwise cost the first pose several hundred ms)."""
+        from mocapd.calibration.camera import CameraModel
+
+        rng = np.random.default_rng(0)
+        uv = np.array([320.0, 240.0]) + rng.normal(0, 40, (N_KP, 2))
+        kp = Keypoints2p5D("warm-up", 0, uv, np.zeros(N_KP), np.full(N_KP, 0.9))
+        try:
+            self.comp.lift(kp, CameraModel.from_fov("warm-up", (640, 480), 60.0))
+        except Exception as e:  # only a warm-up: the real call reports real problems
+            log.debug("lifting warm-up: %s", e)
 
     def _start_recorder(self) -> None:
         if self.comp.make_recorder is None:
