@@ -164,7 +164,7 @@ SCHEMAS: dict[str, dict] = {
         "description": "26 Halpe keypoints of one camera: uv_px (26x2), rel_depth (26), conf (26)",
         "properties": {"kind": _kind("mocapd.keypoints2p5d"), "timestamp": _TIME, "timestamp_ns": {"type": "integer"},
                        "camera": {"type": "string"}, "seq": {"type": "integer"}, "uv_px": _nested(2),
-                       "rel_depth": _NUMS, "conf": _NUMS, "world_m": _nested(2), "presence": {"type": "number"}}},
+                       "rel_depth": _NUMS, "conf": _NUMS, "world_m": _nested(2), "presence": {"type": ["number", "null"]}}},
     "mocapd.Keypoints3D": {
         "title": "mocapd.Keypoints3D", "type": "object",
         "description": "26 Halpe keypoints in metres in `frame`, conf (26), per-view uv (C x 26 x 2)",
@@ -177,7 +177,7 @@ SCHEMAS: dict[str, dict] = {
         "description": "SMPL-layout pose: pose_aa (24x3 rad, local axis-angle), betas (10), trans_m (3), scale",
         "properties": {"kind": _kind("mocapd.smpl_pose"), "timestamp": _TIME, "timestamp_ns": {"type": "integer"},
                        "frame": {"type": "string"}, "seq": {"type": "integer"}, "tracking": {"type": "string"},
-                       "pose_aa": _nested(2), "betas": _NUMS, "trans_m": _NUMS, "scale": {"type": "number"},
+                       "pose_aa": _nested(2), "betas": _NUMS, "trans_m": _NUMS, "scale": {"type": ["number", "null"]},
                        "joints_m": _nested(2), "keypoints_m": _nested(2)}},
 }
 
@@ -203,6 +203,17 @@ def _arr(a) -> Any:
         return x if np.isfinite(x) else None
 
     return fix(out)
+
+
+def _num(x) -> float | None:
+    """A scalar for JSON: non-finite as null."""
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def _unnum(x) -> float:
+    """A JSON scalar back (null = NaN)."""
+    return float("nan") if x is None else float(x)
 
 
 def _np(x, shape=None) -> np.ndarray:
@@ -328,7 +339,10 @@ class McapRecorder:
         return ch
 
     def _write(self, topic: str, schema: str, payload: dict, t_ns: int) -> None:
-        data = json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+        try:
+            data = json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+        except (TypeError, ValueError) as e:  # a NaN or foreign value a payload builder let through
+            raise RecordingError(f"recording {self.path}: cannot encode a message on {topic}: {e}") from e
         with self._lock:
             if self._closed:
                 raise RecordingError(f"recording {self.path} is closed")
@@ -403,7 +417,7 @@ class McapRecorder:
         self._write(keypoints_topic(kp.camera), "mocapd.Keypoints2p5D", {
             "kind": "mocapd.keypoints2p5d", "timestamp": _time(kp.timestamp_ns), "timestamp_ns": kp.timestamp_ns,
             "camera": kp.camera, "seq": kp.seq, "uv_px": _arr(kp.uv_px), "rel_depth": _arr(kp.rel_depth),
-            "conf": _arr(kp.conf), "world_m": _arr(kp.world_m), "presence": float(kp.presence)}, kp.timestamp_ns)
+            "conf": _arr(kp.conf), "world_m": _arr(kp.world_m), "presence": _num(kp.presence)}, kp.timestamp_ns)
         self._write(annotations_topic(kp.camera), "foxglove.ImageAnnotations", annotations_payload(kp),
                     kp.timestamp_ns)
 
@@ -418,7 +432,7 @@ class McapRecorder:
         self._write(topic, "mocapd.SmplPose", {
             "kind": "mocapd.smpl_pose", "timestamp": _time(pose.timestamp_ns), "timestamp_ns": pose.timestamp_ns,
             "frame": pose.frame, "seq": pose.seq, "tracking": pose.tracking, "pose_aa": _arr(pose.pose_aa),
-            "betas": _arr(pose.betas), "trans_m": _arr(pose.trans_m), "scale": float(pose.scale),
+            "betas": _arr(pose.betas), "trans_m": _arr(pose.trans_m), "scale": _num(pose.scale),
             "joints_m": _arr(pose.joints_m), "keypoints_m": _arr(pose.keypoints_m)}, pose.timestamp_ns)
         if pose.is_finite() and np.isfinite(pose.joints_m).all():
             prefix = "" if topic == TOPIC_POSE else topic.strip("/").replace("/", "_") + "/"
@@ -651,7 +665,7 @@ def decode_keypoints(p: dict) -> Keypoints2p5D:
 
     return Keypoints2p5D(camera=p["camera"], timestamp_ns=int(p["timestamp_ns"]), uv_px=_np(p["uv_px"]),
                          rel_depth=_np(p["rel_depth"]), conf=_np(p["conf"]), world_m=_np(p.get("world_m")),
-                         presence=float(p.get("presence", 1.0)), seq=int(p.get("seq", 0)))
+                         presence=_unnum(p.get("presence", 1.0)), seq=int(p.get("seq", 0)))
 
 
 def decode_keypoints3d(p: dict) -> Keypoints3D:
@@ -670,7 +684,7 @@ def decode_pose(p: dict) -> BodyPose:
     from mocapd.fitting.types import BodyPose
 
     return BodyPose(timestamp_ns=int(p["timestamp_ns"]), pose_aa=_np(p["pose_aa"]), betas=_np(p["betas"]),
-                    trans_m=_np(p["trans_m"]), scale=float(p["scale"]), joints_m=_np(p["joints_m"]),
+                    trans_m=_np(p["trans_m"]), scale=_unnum(p["scale"]), joints_m=_np(p["joints_m"]),
                     keypoints_m=_np(p["keypoints_m"]), tracking=p.get("tracking", "tracking"),
                     frame=p.get("frame", "world"), seq=int(p.get("seq", 0)))
 

@@ -277,3 +277,24 @@ def test_killed_writer_loses_under_a_second(tmp_path):
     lost_s = (written[-1] - got[-1]) / 1e9
     assert lost_s < 1.0, f"lost {lost_s:.2f} s of frames"
     assert r.lost_bytes >= 0 and r.report.error
+
+
+def test_non_finite_scalars_are_null_and_come_back_as_nan(tmp_path):
+    """A failed fit (NaN scale) or a NaN presence is recorded as JSON null, never an encoder crash."""
+    import dataclasses
+
+    path = tmp_path / "nan.mcap"
+    bad_pose = dataclasses.replace(pose(5, 1), scale=float("nan"), pose_aa=np.full((24, 3), np.nan))
+    bad_kp = dataclasses.replace(kp2("a", 5, 1), presence=float("nan"))
+    with McapRecorder(path) as rec:
+        rec.write_pose(bad_pose)
+        rec.write_keypoints(bad_kp)
+        rec.write_pose(pose(6, 2))
+        with pytest.raises(RecordingError, match="/pose.*nan.mcap|nan.mcap.*/pose"):
+            rec._write("/pose", "mocapd.SmplPose", {"x": object()}, 7)
+    r = read_recording(path)
+    got = r.poses["/pose"]
+    assert len(got) == 2 and np.isnan(got[0].scale) and np.isnan(got[0].pose_aa).all()
+    assert got[1].scale == pose(6, 2).scale
+    assert np.isnan(r.keypoints["a"][0].presence)
+    assert sum(1 for _ in iter_recording(path, {"/skeleton"})) == 1  # only the finite pose has joint frames
