@@ -38,6 +38,7 @@ from mocapd.daemon.pipeline import Components, Pipeline
 log = logging.getLogger("mocapd.service")
 
 HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGUSR1)
+LOG_STATUS_EVERY_S = 60.0
 
 _PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
 
@@ -271,6 +272,7 @@ class Service:
         status_every = self.cfg.daemon.status_interval_s
         next_status = time.monotonic()
         next_wd = time.monotonic()
+        next_log = time.monotonic() + LOG_STATUS_EVERY_S
         while not self.should_exit:
             now = time.monotonic()
             deadlines = [next_status, now + 0.5]
@@ -310,8 +312,13 @@ class Service:
                 if p.frames_flowing(wd):
                     self.notify.watchdog()
             if now >= next_status:
+                status_every = self.cfg.daemon.status_interval_s
                 next_status = now + status_every
                 self.notify.status(p.status_line())
+            if now >= next_log:  # a heartbeat line in the journal
+                next_log = now + LOG_STATUS_EVERY_S
+                if p.first_frame:
+                    log.info("status: %s", p.status_line())
             if self.exit_when_done and p.wait_done(0):
                 log.info("every source ended: stopping")
                 self.should_exit = True
@@ -328,6 +335,9 @@ class Service:
             self.notify.status(f"reload refused: {str(e).splitlines()[0]}")
             return False
         log.info("reloading config %s", new.source)
+        for sec in ("metrics", "preview"):
+            if getattr(new, sec) != getattr(self.cfg, sec):
+                log.warning("[%s] changed: its endpoint keeps its address until a restart", sec)
         self.notify.reloading()
         if self.pipeline is not None:  # a latched e-stop survives the reload
             self.estop_latched = self.pipeline.estopped
