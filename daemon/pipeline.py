@@ -2,10 +2,15 @@
 
 ::
 
-    source[cam] ─Mailbox─▶ perception[cam] ─KeyedMailbox─▶ fusion ─Mailbox─▶ fit ─▶ SinkFanout
-      (one per camera)       (one per camera)      (group views, triangulate    (fit, filter,
-                                                    or lift best view,           tracking state,
-                                                    keypoint filter)             publish)
+    source[cam] ─KeyedMailbox─▶ sync ─Mailbox─▶ perception ──▶ worker[cam] (one thread per camera)
+    (one per camera)           (frame sets:     (fork-join:   ◀── answers
+                                FrameGrouper)    all views of one set)
+                                                     │ Mailbox
+                                                     ▼
+                         fusion (triangulate, or lift the best view; keypoint filter)
+                                                     │ Mailbox
+                                                     ▼
+                         fit (fitting, pose filter, tracking state) ──▶ SinkFanout
 
 Every value keeps its capture timestamp and a :class:`Trace` that collects
 the time each stage spent on it; end-to-end latency (capture → handed to the
