@@ -33,9 +33,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 PRESETS = {
     "cpu": {
-        "synthetic": {"frames": 6, "size": 64, "views": [1, 3], "iters": 700},
-        "demo": {"frames": 12, "max_side": 128, "iters": 700},
-        "train": {"n_rays": 256, "n_coarse": 24, "n_fine": 8, "pose_start": 300, "render_every": 0, "ckpt_every": 100},
+        "synthetic": {"frames": 6, "size": 64, "views": [1, 3], "iters": 500},
+        "demo": {"frames": 12, "max_side": 128, "iters": 500},
+        "train": {"n_rays": 256, "n_coarse": 24, "n_fine": 8, "pose_start": 250, "render_every": 250, "ckpt_every": 100},
     },
     "gpu": {
         "synthetic": {"frames": 30, "size": 256, "views": [1, 4], "iters": 3000},

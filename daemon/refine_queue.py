@@ -319,7 +319,15 @@ class RefineWorker:
         """Work until stopped (or, with once, until the queue is empty). Returns jobs handled."""
         lower_priority(self.cfg.nice)
         n = 0
-        with self.queue.worker_lock():
+        server = None
+        with self.queue.worker_lock(), contextlib.ExitStack() as stack:
+            if getattr(self.cfg, "metrics_port", None) is not None:
+                from mocapd.daemon.metrics import MetricsServer
+
+                server = MetricsServer(RefineMetrics(self.queue).registry, "127.0.0.1", self.cfg.metrics_port)
+                stack.callback(server.close)
+                self.metrics_url = server.url
+                log.info("refine metrics on %s", server.url)
             self.queue.write_status(state="idle", pid=os.getpid(), job=None, host=socket.gethostname())
             for job in self.queue.jobs("running"):  # a previous worker died mid-job: resume it
                 log.info("resuming interrupted job %s", job.id)

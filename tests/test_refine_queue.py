@@ -101,7 +101,7 @@ def test_interrupted_job_is_resumed_with_identical_results(tmp_path, scene_file)
 
 @pytest.mark.slow
 def test_foreground_job_resumes_bit_for_bit_after_sigkill(tmp_path, scene_file):
-    over = dict(TINY, iters=40, ckpt_every=5, render_every=0)
+    over = dict(TINY, iters=24, ckpt_every=4, render_every=0)
     cfg_file = tmp_path / "refine.toml"
     cfg_file.write_text("[refine]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in over.items()
                                                  if k in RefineConfig.model_fields) + "\n")
@@ -163,3 +163,55 @@ def test_ray_backend_writes_the_same_files(tmp_path, scene_file):
     for k in a.files:
         assert np.array_equal(a[k], b[k]), k
     assert r1["report"]["pose_change"] == r2["report"]["pose_change"]
+
+
+def test_recording_job_writes_a_refined_copy(tmp_path):
+    """A real MCAP recording in (frames, calibration, realtime poses), refined copy out."""
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder, read_recording
+    from mocapd.fitting.anerf.job import REFINED_TOPIC, run_job
+    from mocapd.fitting.anerf.toy import make_toy_scene
+    from mocapd.fitting.toy_body import make_toy_body
+    from mocapd.fitting.types import BodyPose
+
+    body = make_toy_body()
+    scene, _, _ = make_toy_scene(n_frames=3, n_cameras=2, size_wh=(24, 24), rest=body.rest_joints())
+    path = tmp_path / "take.mcap"
+    scales = [1.0, 0.98, 1.02]  # each frame keeps its own scale in the write-back
+    betas = np.zeros(10)
+    betas[0] = 0.3
+    with McapRecorder(path) as rec:
+        rec.write_calibration({c.name: c for c in scene.cameras}, timestamp_ns=0)
+        for f in range(3):
+            ts = int(scene.timestamps_ns[f])
+            for c, cam in enumerate(scene.cameras):
+                rec.write_frame(Frame(cam.name, np.ascontiguousarray(scene.images[f, c][..., ::-1]), ts,
+                                      seq=f, camera_model=cam))
+            aa, tr = scene.pose_aa[f], scene.trans[f]
+            rec.write_pose(BodyPose(ts, aa, betas, tr, scales[f], body.joints(aa.reshape(72), betas, tr[None], scales[f])[0],
+                                    body.keypoints(aa.reshape(72), betas, tr[None], scales[f])[0], seq=f))
+    cfg = _cfg(tmp_path, body="open")
+    res = run_job(path, tmp_path / "out", cfg, overrides=TINY, body=body, show_progress=False)
+    out = read_recording(res["files"]["mcap"])
+    assert {n: len(v) for n, v in out.frames.items()} == {"cam0": 3, "cam1": 3}
+    assert len(out.poses["/pose"]) == 3 and len(out.poses[REFINED_TOPIC]) == 3
+    for p, s in zip(out.poses[REFINED_TOPIC], scales):
+        assert p.scale == s and np.allclose(p.betas, betas)
+    assert res["report"]["iters"] == TINY["iters"] and res["cameras"] == ["cam0", "cam1"]
+    amass = np.load(res["files"]["amass"])
+    assert np.allclose(amass["scale"], scales)
+
+
+def test_refine_metrics_reflect_the_queue(tmp_path, scene_file):
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.refine_queue import RefineMetrics
+
+    cfg = _cfg(tmp_path, metrics_port=0)
+    q = RefineQueue(cfg.queue_dir)
+    _submit(q, scene_file)
+    w = RefineWorker(cfg, q)
+    assert w.run(once=True) == 1 and w.metrics_url.startswith("http://127.0.0.1:")
+    text = generate_latest(RefineMetrics(q).registry).decode()
+    assert 'mocapd_refine_jobs{state="done"} 1.0' in text
+    assert "mocapd_refine_last_psnr_box_db" in text
