@@ -83,6 +83,7 @@ class PreviewServer:
         self._lock = threading.Lock()
         self._frames: dict[str, tuple] = {}  # camera -> (frame, kp2d) latest, not yet encoded
         self._last_pose = None
+        self._pose_scheduled = False  # one pending hand-over to the server loop at most
         self._wake = threading.Event()
         self.stats = {"frames_sent": 0, "poses_sent": 0, "clients": 0}
         self._start_error: BaseException | None = None
@@ -135,10 +136,17 @@ class PreviewServer:
                 self._frames[camera] = (f, keypoints)
 
     def publish_pose(self, pose) -> None:
+        """Latest pose; sent at full rate, but a busy server loop gets only the newest
+        (at most one hand-over is pending, so nothing queues up behind a stalled loop)."""
         self._last_pose = pose
         loop = self._loop
-        if loop is not None and not self._stop.is_set():
-            loop.call_soon_threadsafe(self._send_pose, pose)
+        if loop is None or self._stop.is_set():
+            return
+        with self._lock:
+            if self._pose_scheduled:
+                return
+            self._pose_scheduled = True
+        loop.call_soon_threadsafe(self._send_latest_pose)
 
     def set_estop(self, latched: bool) -> None:
         """Tell the pages the daemon's e-stop state (e.g. after ``mocapd estop``)."""
@@ -244,8 +252,15 @@ class PreviewServer:
             "latency_ms": None if lat is None else round(float(lat), 2),
         })
 
+    def _send_latest_pose(self) -> None:
+        with self._lock:
+            self._pose_scheduled = False
+        pose = self._last_pose
+        if pose is not None:
+            self._send_pose(pose)
+
     def _send_pose(self, pose) -> None:
-        if not self._clients or not pose.is_finite():
+        if not self._clients or not (pose.is_finite() and np.isfinite(pose.joints_m).all()):
             return
         self._broadcast("pose", self._pose_msg(pose))
         self.stats["poses_sent"] += 1
@@ -284,9 +299,12 @@ class PreviewServer:
         if not ok:
             raise ValueError("JPEG encoding failed")
         kp_list = None
-        if kp is not None:
-            uv = np.asarray(kp.uv_px) * s
-            kp_list = np.round(np.column_stack([uv, kp.conf]), 2).tolist()
+        if kp is not None:  # non-finite keypoints go out as unseen (the page's JSON has no NaN)
+            uv = np.asarray(kp.uv_px, np.float64) * s
+            conf = np.asarray(kp.conf, np.float64)
+            ok = np.isfinite(uv).all(axis=1) & np.isfinite(conf)
+            kp_list = np.round(np.column_stack([np.where(ok[:, None], uv, 0.0), np.where(ok, conf, 0.0)]),
+                               2).tolist()
         skel = None
         cam = frame.camera_model
         if pose is not None and cam is not None and pose.is_finite():

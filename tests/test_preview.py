@@ -110,6 +110,38 @@ def test_nan_pose_is_not_sent(server):
         assert recv_type(ws, "pose")["seq"] == 2
 
 
+def _strict_json(text):
+    """JSON as a browser's JSON.parse reads it: NaN / Infinity are errors."""
+    def refuse(c):
+        raise ValueError(f"not JSON: {c}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_non_finite_values_never_reach_the_page(server):
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
+        recv_type(ws, "hello")
+        good = pose(seq=1)
+        J = good.joints_m.copy()
+        J[5] = np.nan  # finite parameters, broken joints
+        server.publish_pose(BodyPose(good.timestamp_ns, good.pose_aa, good.betas, good.trans_m, 1.0, J,
+                                     good.keypoints_m, frame=good.frame, seq=1))
+        server.publish_pose(pose(seq=2))
+        assert recv_type(ws, "pose")["seq"] == 2
+        f, kp = frame_and_kp()
+        uv = kp.uv_px.copy()
+        uv[1] = np.nan
+        conf = kp.conf.copy()
+        conf[1] = 0.8
+        server.publish_frame(f, Keypoints2p5D("cam0", f.timestamp_ns, uv, np.zeros(26), conf))
+        deadline = time.monotonic() + 5
+        while True:
+            m = _strict_json(ws.recv(timeout=deadline - time.monotonic()))
+            if m["type"] == "frame":
+                break
+        assert m["kp"][1] == [0.0, 0.0, 0.0] and m["kp"][0] == [100.0, 100.0, 1.0]
+
+
 def test_slow_client_does_not_hold_back_others(server):
     with connect(f"ws://127.0.0.1:{server.port}/ws") as _slow, \
             connect(f"ws://127.0.0.1:{server.port}/ws") as fast:  # _slow never reads
