@@ -212,6 +212,7 @@ class PosePrior:
         self.n_res = 5 * self.joints.size
         nj0 = self.joints.size
         self._fperm = (3 * np.arange(nj0)[:, None] + perm).ravel()
+        self._E = np.eye(3)[perm]  # (n, 3, 3): row r = unit vector of model axis perm[j, r]
         amin = np.deg2rad(1.0)
         self._A1p, self._A1n = np.maximum(self.hi[:, 1], amin), np.maximum(-self.lo[:, 1], amin)
         self._A2p, self._A2n = np.maximum(self.hi[:, 2], amin), np.maximum(-self.lo[:, 2], amin)
@@ -253,54 +254,45 @@ class PosePrior:
         cost = self.w_limit * float(r_tw @ r_tw + r_sw @ r_sw) + self.w_rest * float(phi2.sum())
         g = np.zeros((N_JOINTS, 3))
         g[self.joints] = self.w_rest * th
-        act = np.nonzero((r_tw != 0.0) | (r_sw > 0.0))[0]
-        if act.size == 0:
+        act_t = r_tw != 0.0
+        act_s = r_sw > 0.0
+        if not (act_t.any() or act_s.any()):
             return cost, g, self._H_rest
-        # Jacobians of the active joints only, reusing the quantities above (see
-        # swing_twist_params for the derivation)
-        th, k, w, p, a1, a2 = th[act], k[act], w[act], p[act], a1[act], a2[act]
-        nn, m, f = nn[act], m[act], f[act]
-        ms, phi2_a, phi_a = ms[act], phi2[act], phi[act]
-        sgn = np.where(np.cos(0.5 * phi_a) < 0, -1.0, 1.0)
+        # Jacobians (all joints at once, masked; see swing_twist_params for the derivation):
+        # d tau and d s_i as combinations of dp, da1, da2, dw (rows of dq/dtheta)
         n2 = nn * nn
-        q2 = m * m + n2
         mm = np.where(ms, 1.0, m)
         sig = 2.0 * np.arctan2(m, nn)
-        g_m = np.where(
-            ms, -4.0 / (3.0 * n2 * n2), (2.0 * nn / q2 / (mm * nn) - sig / (mm * mm * nn)) / mm
-        )
-        f_n = np.where(ms, -4.0 / (n2 * nn), -2.0 * m / q2 / (mm * nn) - sig / (mm * n2))
+        q2 = m * m + n2  # = 1 for a unit quaternion
+        g_m = np.where(ms, -4.0 / (3.0 * n2 * n2), (2.0 / q2 - sig / (mm * nn)) / (mm * mm))
+        f_n = np.where(ms, -4.0 / (n2 * nn), (-2.0 * m / q2 - sig / nn) / (mm * nn))
         u1 = w * a1 - p * a2
         u2 = w * a2 + p * a1
         fp, fw = f_n * p / nn, f_n * w / nn
-        # rows: d/d(p, a1, a2, w)
-        dtw = np.stack([2 * w / n2, 0 * w, 0 * w, -2 * p / n2], -1)
-        ds1 = np.stack(
-            [fp * u1 - f * a2, g_m * a1 * u1 + f * w, g_m * a2 * u1 - f * p, fw * u1 + f * a1], -1
-        )
-        ds2 = np.stack(
-            [fp * u2 + f * a1, g_m * a1 * u2 + f * p, g_m * a2 * u2 + f * w, fw * u2 + f * a2], -1
-        )
-        # dq/dtheta: v = k theta (k signed), w = |cos(phi/2)|
-        ps = np.where(phi_a < 1e-4, 1.0, phi_a)
-        kp_over = np.where(phi_a < 1e-4, -1.0 / 24.0 + phi2_a / 960.0,
-                           (0.5 * ps * np.cos(0.5 * ps) - np.sin(0.5 * ps)) / (ps * ps * ps)) * sgn  # fmt: skip
-        na = act.size
-        dv = k[:, None, None] * np.eye(3) + kp_over[:, None, None] * th[:, :, None] * th[:, None, :]
-        dq = np.empty((na, 4, 3))
-        dq[:, :3] = np.take_along_axis(dv, _perm(self.axis[act])[:, :, None], axis=1)
-        dq[:, 3] = -0.5 * k[:, None] * th
-        jt = np.einsum("ni,nij->nj", dtw, dq) * (r_tw[act] != 0.0)[:, None]
-        e = np.sqrt(z1[act] ** 2 + z2[act] ** 2)
-        es = np.where(r_sw[act] > 0, e, 1.0)
-        A1 = np.where(s1[act] >= 0, self._A1p[act], self._A1n[act])
-        A2 = np.where(s2[act] >= 0, self._A2p[act], self._A2n[act])
-        de = (z1[act] / (A1 * es))[:, None] * ds1 + (z2[act] / (A2 * es))[:, None] * ds2
-        js = np.einsum("ni,nij->nj", de, dq) * (r_sw[act] > 0)[:, None]
+        es = np.where(act_s, np.sqrt(z1 * z1 + z2 * z2), 1.0)
+        c1 = np.where(act_s, z1 / (np.where(s1 >= 0, self._A1p, self._A1n) * es), 0.0)
+        c2 = np.where(act_s, z2 / (np.where(s2 >= 0, self._A2p, self._A2n) * es), 0.0)
+        cp = c1 * (fp * u1 - f * a2) + c2 * (fp * u2 + f * a1)
+        ca1 = c1 * (g_m * a1 * u1 + f * w) + c2 * (g_m * a1 * u2 + f * p)
+        ca2 = c1 * (g_m * a2 * u1 - f * p) + c2 * (g_m * a2 * u2 + f * w)
+        cw = c1 * (fw * u1 + f * a1) + c2 * (fw * u2 + f * a2)
+        # dq/dtheta rows: d v_r = k e_r + kp_over theta_r theta (permuted), dw = -k/2 theta
+        small = phi < 1e-4
+        ps = np.where(small, 1.0, phi)
+        kp_over = np.where(small, -1.0 / 24.0 + phi2 / 960.0,
+                           (0.5 * ps * np.cos(0.5 * ps) - np.sin(0.5 * ps)) / (ps * ps * ps))  # fmt: skip
+        kp_over = np.where(np.cos(0.5 * phi) < 0, -kp_over, kp_over)
+        thp = th.ravel()[self._fperm].reshape(n, 3) * kp_over[:, None]
+        E = self._E  # (n, 3, 3): one-hot rows of the permuted axes
+        dp = k[:, None] * E[:, 0] + thp[:, :1] * th
+        da1 = k[:, None] * E[:, 1] + thp[:, 1:2] * th
+        da2 = k[:, None] * E[:, 2] + thp[:, 2:3] * th
+        dw = -0.5 * k[:, None] * th
+        jt = np.where(act_t[:, None], (2 * w / n2)[:, None] * dp - (2 * p / n2)[:, None] * dw, 0.0)
+        js = cp[:, None] * dp + ca1[:, None] * da1 + ca2[:, None] * da2 + cw[:, None] * dw
         wl = self.w_limit
-        H = self._H_rest.copy()
-        H[act] += wl * (jt[:, :, None] * jt[:, None, :] + js[:, :, None] * js[:, None, :])
-        g[self.joints[act]] += wl * (r_tw[act, None] * jt + r_sw[act, None] * js)
+        H = self._H_rest + wl * (jt[:, :, None] * jt[:, None, :] + js[:, :, None] * js[:, None, :])
+        g[self.joints] += wl * (r_tw[:, None] * jt + r_sw[:, None] * js)
         return cost, g, H
 
     def residual_blocks(self, theta_sel, jac: bool = False, rows=None):

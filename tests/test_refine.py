@@ -143,3 +143,18 @@ def test_adam_and_lm_reduce_the_loss_on_noisy_keypoints(toy):
     _, il = ref.solve_lm(init, fd, iters=5)
     assert ia.cost < ia.cost_init and il.cost < il.cost_init
     assert il.cost < 0.9 * il.cost_init and ia.cost < 0.9 * ia.cost_init
+
+
+def test_prior_normal_terms_match_residual_jacobian():
+    """The refinement's fast path (normal_terms) equals J^T r and J^T J of the residuals."""
+    pr = PosePrior()
+    rng = np.random.default_rng(6)
+    for scale in (0.3, 1.0, 2.0):
+        th = rng.normal(scale=scale, size=(24, 3))
+        cost, g, H = pr.normal_terms(th)
+        r, J = pr.residuals(th, jac=True)
+        assert cost == pytest.approx(float(r @ r), rel=1e-12)
+        np.testing.assert_allclose(g.ravel(), J.T @ r, atol=1e-10)
+        JJ = (J.T @ J).reshape(24, 3, 24, 3)
+        blocks = np.stack([JJ[j, :, j, :] for j in pr.joints])
+        np.testing.assert_allclose(H, blocks, atol=1e-10)
