@@ -422,11 +422,13 @@ class _CameraWorker:
                             self.reconnects += 1
                             log.info("camera %s: reconnected", self.name)
                         opened_once = True
-                        backoff = 0.1
-                    except DeviceError as e:
+                    except Exception as e:  # DeviceError, or anything a driver raises: retry
                         self.failures += 1
                         self.up = False
-                        log.warning("camera %s: cannot open (%s); retrying in %.1f s", self.name, e, backoff)
+                        if isinstance(e, DeviceError):
+                            log.warning("camera %s: cannot open (%s); retrying in %.1f s", self.name, e, backoff)
+                        else:
+                            _stage_error(f"camera {self.name} open", e)
                         p._stop_intake.wait(backoff)
                         backoff = min(backoff * 2, self.cfg.reconnect_max_s)
                         continue
@@ -434,11 +436,16 @@ class _CameraWorker:
                     f = self.src.read(timeout=self.cfg.read_timeout_s)
                 except (EOFError, StopIteration):
                     f, self.ended = None, True
-                except DeviceError as e:
+                except Exception as e:  # a driver that raises is closed and opened again
                     self.failures += 1
                     self.up = False
-                    log.warning("camera %s: read failed (%s); reconnecting", self.name, e)
+                    if isinstance(e, DeviceError):
+                        log.warning("camera %s: read failed (%s); reconnecting", self.name, e)
+                    else:
+                        _stage_error(f"camera {self.name} read", e)
                     self._close_src()
+                    p._stop_intake.wait(backoff)  # bounded back-off: no spin on a failing device
+                    backoff = min(backoff * 2, self.cfg.reconnect_max_s)
                     continue
                 if f is None:
                     if self.ended or getattr(self.src, "at_end", False) or getattr(self.src, "eof", False):
@@ -455,6 +462,7 @@ class _CameraWorker:
                     log.debug("camera %s: frame out of order dropped", self.name)
                     continue
                 self.last_ts = f.timestamp_ns
+                backoff = 0.1  # frames flow again
                 now = time.monotonic_ns()
                 self.frames += 1
                 self.up = True
