@@ -130,11 +130,20 @@ def run_synthetic(preset: str, out: Path, device: str) -> list[dict]:
         dt = time.perf_counter() - t0
         J1 = tr.refined()["joints"]
         gt = scene.gt_joints
+        # ablation: the same schedule with the photometric term off (priors alone)
+        ab = ANeRFTrainer(scene, TrainSettings(**{**kw, "w_photo": 0.0, "pose_gate_psnr": -1e9, "render_every": 0}),
+                          out / f"priors_only_{views}view", device=device)
+        for f in ab.out.glob("checkpoint.pt"):
+            f.unlink()
+        while ab.step < s.iters:
+            ab.train_step()
+        J2 = ab.refined()["joints"]
         b, a = pa_mpjpe_mm(J0, gt), pa_mpjpe_mm(J1, gt)
         rows.append({"case": f"synthetic {views} view(s)", "frames": scene.n_frames, "size": scene.hw,
                      "iters": s.iters, "time_s": dt, "psnr_box_db": rep["psnr_box_db"],
                      "pa_mpjpe_before_mm": b, "pa_mpjpe_after_mm": a, "gain_pct": 100 * (b - a) / b,
                      "mpjpe_before_mm": mpjpe_mm(J0, gt), "mpjpe_after_mm": mpjpe_mm(J1, gt),
+                     "pa_mpjpe_priors_only_mm": pa_mpjpe_mm(J2, gt),
                      "pose_active_from": rep["pose_active_from"]})
         print(json.dumps(rows[-1]), flush=True)
     return rows
@@ -235,7 +244,8 @@ def main(argv=None) -> int:
     for r in rows:
         if "pa_mpjpe_before_mm" in r:
             print(f"  {r['case']:<34} PA-MPJPE {r['pa_mpjpe_before_mm']:6.1f} -> {r['pa_mpjpe_after_mm']:6.1f} mm "
-                  f"({r['gain_pct']:+.1f} %), PSNR {r['psnr_box_db']:.1f} dB, {r['time_s']:.0f} s")
+                  f"({r['gain_pct']:+.1f} %; priors alone {r['pa_mpjpe_priors_only_mm']:.1f}), "
+                  f"PSNR {r['psnr_box_db']:.1f} dB, {r['time_s']:.0f} s")
         else:
             print(f"  {r['case']:<34} held-out reprojection {r['heldout_px_before']:6.1f} -> "
                   f"{r['heldout_px_after']:6.1f} px, PSNR {r['psnr_box_db']:.1f} dB, {r['time_s']:.0f} s")

@@ -68,6 +68,7 @@ class TrainSettings:
     density_scale: float = 1.0
     density_act: str = "relu"
     w_mask: float = 0.0
+    w_photo: float = 1.0
     pose_eps: float = 0.01
     w_pose_reg: float = 2.0
     w_smooth: float = 0.05
@@ -251,12 +252,17 @@ class ANeRFTrainer:
         cyl = self._cylinder(J)
         tau = tau_schedule(self.step, s.tau_start, s.tau_max, s.tau_decade_steps)
         code = self.codes(f * C + c) if s.code_size > 0 else None
-        col_c, col_f, acc = self._render_rays(o, d, f, bg, J, Rg, cyl, code, tau, train=True)
-        photo = photometric_l1(col_c, target)
-        main = col_f if col_f is not None else col_c
-        if col_f is not None:
-            photo = photo + photometric_l1(col_f, target)
-        loss = photo
+        if s.w_photo > 0:
+            col_c, col_f, acc = self._render_rays(o, d, f, bg, J, Rg, cyl, code, tau, train=True)
+            photo = photometric_l1(col_c, target)
+            main = col_f if col_f is not None else col_c
+            if col_f is not None:
+                photo = photo + photometric_l1(col_f, target)
+        else:  # ablation: the priors alone move the poses, nothing is rendered
+            acc = torch.zeros_like(target[:, 0])
+            main = bg
+            photo = torch.zeros((), device=self.dev)
+        loss = s.w_photo * photo
         # optional bootstrap (not in A-NeRF): opacity towards the person mask, fading
         # out linearly until the poses are released, so pose refinement stays photometric
         wm = s.w_mask * max(0.0, 1.0 - self.step / max(1, s.pose_start))
@@ -270,7 +276,8 @@ class ANeRFTrainer:
             smooth = acceleration_prior(self.rot6d) + acceleration_prior(J)
             loss = loss + s.w_pose_reg * reg + s.w_smooth * smooth
         self.opt_net.zero_grad(set_to_none=True)
-        loss.backward()
+        if loss.requires_grad:
+            loss.backward()
         lr = s.lr * 0.1 ** (self.step / s.lr_decay_steps)
         for g in self.opt_net.param_groups:
             g["lr"] = lr
