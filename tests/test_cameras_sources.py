@@ -288,3 +288,28 @@ def test_video_reader_every_nth_frame_and_clear_errors(tmp_path):
     for name in ("b.PNG", "a.jpg", "c.txt"):
         (tmp_path / name).write_bytes(b"")
     assert [p.name for p in list_images(tmp_path)] == ["a.jpg", "b.PNG"]
+
+
+def test_slow_video_at_recorded_timing_is_not_a_failing_camera(tmp_path):
+    """Frames further apart than read_timeout_s (a slow or time-lapse file played at its
+    recorded timing) are waited for: no failure, no reopen from the first frame."""
+    import cv2
+
+    path = tmp_path / "slow.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 5.0, (64, 48))
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write video")
+    for i in range(4):
+        vw.write(np.full((48, 64, 3), 60 * i, np.uint8))
+    vw.release()
+    cfg = CameraConfig(name="v", kind="video", path=str(path), realtime=True, read_timeout_s=0.05)
+    got = []
+    with open_camera(cfg) as cam:
+        deadline = time.monotonic() + 5.0
+        while not cam.at_end and time.monotonic() < deadline:
+            f = cam.read(0.02)
+            if f is not None:
+                got.append(f.meta["index"])
+        stats = cam.stats
+    assert got == [0, 1, 2, 3]
+    assert stats.failures == 0 and stats.reconnects == 0

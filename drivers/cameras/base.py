@@ -178,6 +178,11 @@ class CameraSource(abc.ABC):
     def _close_internal(self) -> None:
         """Release the device; must not raise."""
 
+    def _waiting_on_schedule(self) -> bool:
+        """True while the source holds its next frame back on purpose (a file played at its
+        recorded timing): no frame then is not a fault, however long the gap."""
+        return False
+
     # -------------------------------------------------------------- public
     def open(self) -> CameraSource:
         """Open the device, retrying with back-off for at most ``open_timeout_s``.
@@ -260,7 +265,7 @@ class CameraSource(abc.ABC):
                         self._failing_since = None
                         self._backoff.reset()
                     return self._deliver(raw)
-                if now - self._last_fresh > self.cfg.read_timeout_s:
+                if now - self._last_fresh > self.cfg.read_timeout_s and not self._waiting_on_schedule():
                     why = "frames frozen (stale)" if self.stats.stale else "no frame"
                     self._fail(f"{why} for {now - self._last_fresh:.2f} s (read_timeout_s {self.cfg.read_timeout_s:g})")
                     continue

@@ -89,6 +89,9 @@ class _TimelineSource(CameraSource):
     def _frame_period_ns(self) -> int:
         return int(round(1e9 / self.cfg.fps))
 
+    def _waiting_on_schedule(self) -> bool:
+        return self._pending is not None and bool(self.cfg.realtime)
+
     def _read_internal(self, timeout: float) -> RawFrame | None:
         if self._pending is None:
             try:
