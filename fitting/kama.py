@@ -297,7 +297,6 @@ class Kama:
                 Wf.append(wf)
                 Wt.append(wt)
         self._alt_from, self._alt_to = np.array(Wf), np.array(Wt)
-        self._oc_row = self._alts  # joints with a one-child rule
 
     def _shape(self, betas) -> tuple[ShapeState, np.ndarray]:
         key = b"" if betas is None else np.asarray(betas, np.float64).tobytes()
@@ -324,8 +323,9 @@ class Kama:
         return R, ok
 
     def _hinge(self, oc, L, a_, good, Gp, d_rest, X, Xbar, c) -> None:
-        """Replace the dropped twist of hinge-limb roots (in place) by the twist that puts
-        the observed limb plane's normal on the child's hinge axis (see HINGE)."""
+        """Replace the dropped twist of hinge-limb roots (in place) by the twist after which
+        the child's observed bone is reachable by a rotation about its hinge axis alone
+        (see HINGE); blended out for straight limbs, where the twist is ambiguous."""
         if not any(j in HINGE for j in oc):
             return
         rows = [n for n, j in enumerate(oc) if j in HINGE and good[n]]
