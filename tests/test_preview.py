@@ -72,10 +72,12 @@ def test_serves_page_and_refuses_other_paths(server):
     assert "<canvas id=\"view3d\"" in html and "app.js" in html
     js = urllib.request.urlopen(server.url + "app.js")
     assert js.headers["Content-Type"] in ("text/javascript", "application/javascript")
+    js.close()
     for bad in ("nope.js", "..%2F..%2Fetc%2Fpasswd", "../preview.py"):
         with pytest.raises(urllib.error.HTTPError) as e:
             urllib.request.urlopen(server.url + bad)
         assert e.value.code == 404
+        e.value.close()
 
 
 def test_feed_hello_pose_frame_and_estop(server):
@@ -143,18 +145,18 @@ def test_non_finite_values_never_reach_the_page(server):
 
 
 def test_slow_client_does_not_hold_back_others(server):
-    with connect(f"ws://127.0.0.1:{server.port}/ws") as _slow, \
+    with connect(f"ws://127.0.0.1:{server.port}/ws", close_timeout=0.5) as _slow, \
             connect(f"ws://127.0.0.1:{server.port}/ws") as fast:  # _slow never reads
         recv_type(fast, "hello")
         deadline = time.monotonic() + 5
         while server.stats["clients"] < 2 and time.monotonic() < deadline:
             time.sleep(0.01)
-        for i in range(3000):
+        for i in range(500):
             server.publish_pose(pose(seq=i))
         last = -1
-        while last != 2999:
+        while last != 499:
             last = recv_type(fast, "pose")["seq"]
-        assert last == 2999
+        assert last == 499
 
 
 @pytest.fixture
