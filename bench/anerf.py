@@ -48,7 +48,7 @@ PRESETS = {
 def pa_mpjpe_mm(pred: np.ndarray, gt: np.ndarray) -> float:
     """Mean per-joint error after per-frame Procrustes alignment with scale (mm). pred, gt (F, J, 3)."""
     errs = []
-    for p, g in zip(pred, gt):
+    for p, g in zip(pred, gt, strict=False):
         mp, mg = p.mean(0), g.mean(0)
         P, G = p - mp, g - mg
         U, S, Vt = np.linalg.svd(P.T @ G)
@@ -110,7 +110,8 @@ def synthetic_scene(n_frames: int, n_views: int, size: int, seed: int = 0, rot_n
 
 
 def run_synthetic(preset: str, out: Path, device: str) -> list[dict]:
-    from mocapd.fitting.anerf.trainer import ANeRFTrainer, PRESETS as TP, TrainSettings
+    from mocapd.fitting.anerf.trainer import PRESETS as TP
+    from mocapd.fitting.anerf.trainer import ANeRFTrainer, TrainSettings
 
     P = PRESETS[preset]
     rows = []

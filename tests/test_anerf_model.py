@@ -9,11 +9,20 @@ torch = pytest.importorskip("torch")
 
 from mocapd.fitting.anerf.encoding import SkeletonEncoder, cutoff, positional_encoding, tau_schedule  # noqa: E402
 from mocapd.fitting.anerf.fk import (  # noqa: E402
-    forward_kinematics, rot6d_to_rotmat, rotmat_to_rot6d, rotmat_to_rotvec_np, rotvec_to_rotmat_np,
+    forward_kinematics,
+    rot6d_to_rotmat,
+    rotmat_to_rot6d,
+    rotmat_to_rotvec_np,
+    rotvec_to_rotmat_np,
 )
 from mocapd.fitting.anerf.losses import acceleration_prior, pose_regulariser  # noqa: E402
 from mocapd.fitting.anerf.network import ANeRFMLP  # noqa: E402
-from mocapd.fitting.anerf.render import cylinder_near_far, pdf_samples, stratified_samples, volume_render  # noqa: E402
+from mocapd.fitting.anerf.render import (  # noqa: E402
+    cylinder_near_far,
+    pdf_samples,
+    stratified_samples,
+    volume_render,
+)
 from mocapd.fitting.anerf.scene import estimate_background  # noqa: E402
 from mocapd.fitting.types import SMPL_PARENTS  # noqa: E402
 
@@ -50,7 +59,7 @@ def test_encoding_is_invariant_to_global_rigid_motion():
     enc = SkeletonEncoder()
     a = enc(pts, d, J, R, 50.0)
     b = enc(pts @ Q.T + tr, d @ Q.T, J @ Q.T + tr, Q @ R, 50.0)
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=False):
         assert torch.allclose(x, y, atol=1e-4)
     # direction part is a unit vector per joint
     r = a[0][..., 360:].reshape(1, 5, 24, 3)

@@ -55,7 +55,7 @@ def test_checkpoint_resume_is_bit_for_bit(tmp_path):
     c = ANeRFTrainer(scene, s, tmp_path / "b")  # a new process would do the same
     c.train(show_progress=False)
     assert c.step == 8
-    for x, y in [(a.rot6d, c.rot6d), (a.trans, c.trans)] + list(zip(a.coarse.parameters(), c.coarse.parameters())):
+    for x, y in [(a.rot6d, c.rot6d), (a.trans, c.trans)] + list(zip(a.coarse.parameters(), c.coarse.parameters(), strict=False)):
         assert torch.equal(x.detach(), y.detach())
     assert a.history == c.history
 

@@ -16,6 +16,7 @@ import pytest
 pytest.importorskip("torch")
 
 from mocapd.daemon.config import RefineConfig  # noqa: E402
+from mocapd.daemon.errors import MocapError  # noqa: E402
 from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines  # noqa: E402
 
 pytestmark = pytest.mark.torch
@@ -56,7 +57,7 @@ def test_queue_survives_restarts_and_claims_atomically(tmp_path, scene_file):
     assert q.claim().id == b.id and q.claim() is None
     q.fail(j, "boom")
     assert json.loads((tmp_path / "q" / "failed" / f"{a.id}.json").read_text())["error"] == "boom"
-    with pytest.raises(Exception):
+    with pytest.raises(MocapError):
         q.submit(tmp_path / "missing.mcap")
 
 
@@ -77,7 +78,7 @@ def test_worker_runs_jobs_and_reports_status(tmp_path, scene_file):
     assert st["state"] == "stopped" and st["counts"]["done"] == 1
     assert "done 1" in status_lines(cfg.queue_dir)[0]
     # one worker per queue
-    with q.worker_lock(), pytest.raises(Exception, match="another refine worker"):
+    with q.worker_lock(), pytest.raises(MocapError, match="another refine worker"):
         RefineWorker(cfg, q).run(once=True)
 
 
@@ -107,10 +108,9 @@ def test_foreground_job_resumes_bit_for_bit_after_sigkill(tmp_path, scene_file):
                                                  if k in RefineConfig.model_fields) + "\n")
     cmd = [sys.executable, "-m", "mocapd.daemon.cli", "refine", str(scene_file), "--config", str(cfg_file),
            "--device", "cpu", "--no-progress"]
-    from mocapd.fitting.anerf.job import run_job
-
     # the test's own reference run (same settings, uninterrupted)
     from mocapd.daemon.config import load_config
+    from mocapd.fitting.anerf.job import run_job
 
     ref = run_job(scene_file, tmp_path / "ref", load_config(cfg_file).refine.model_copy(update={"device": "cpu"}),
                   show_progress=False)
@@ -195,7 +195,7 @@ def test_recording_job_writes_a_refined_copy(tmp_path):
     out = read_recording(res["files"]["mcap"])
     assert {n: len(v) for n, v in out.frames.items()} == {"cam0": 3, "cam1": 3}
     assert len(out.poses["/pose"]) == 3 and len(out.poses[REFINED_TOPIC]) == 3
-    for p, s in zip(out.poses[REFINED_TOPIC], scales):
+    for p, s in zip(out.poses[REFINED_TOPIC], scales, strict=False):
         assert p.scale == s and np.allclose(p.betas, betas)
     assert res["report"]["iters"] == TINY["iters"] and res["cameras"] == ["cam0", "cam1"]
     amass = np.load(res["files"]["amass"])

@@ -19,14 +19,19 @@ from __future__ import annotations
 import json
 import logging
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
 
 from mocapd.daemon.errors import RecordingError
-from mocapd.fitting.anerf.scene import RefineScene, estimate_background, mask_from_joints, scale_camera
+from mocapd.fitting.anerf.scene import (
+    RefineScene,
+    estimate_background,
+    mask_from_joints,
+    scale_camera,
+)
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +91,7 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     masks = np.zeros((F, C, H, W), bool)
     valid = np.zeros((F, C), bool)
     kp_masks = {n: {k.timestamp_ns: k.mask for k in rec.keypoints.get(n, []) if k.mask is not None} for n in names}
-    for c, (cam, frames) in enumerate(zip(cams, per_cam)):
+    for c, (cam, frames) in enumerate(zip(cams, per_cam, strict=False)):
         fts = np.array([fr.timestamp_ns for fr in frames], np.int64)
         for f, p in enumerate(poses):
             i = int(np.argmin(np.abs(fts - p.timestamp_ns)))

@@ -20,19 +20,30 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
 from torch import nn
 
 from mocapd.fitting.anerf.encoding import SkeletonEncoder, tau_schedule
-from mocapd.fitting.anerf.fk import forward_kinematics, rot6d_to_rotmat, rotmat_to_rot6d, rotmat_to_rotvec_np, rotvec_to_rotmat_np
+from mocapd.fitting.anerf.fk import (
+    forward_kinematics,
+    rot6d_to_rotmat,
+    rotmat_to_rot6d,
+    rotmat_to_rotvec_np,
+    rotvec_to_rotmat_np,
+)
 from mocapd.fitting.anerf.losses import acceleration_prior, photometric_l1, pose_regulariser, psnr
 from mocapd.fitting.anerf.network import ANeRFMLP
-from mocapd.fitting.anerf.render import cylinder_near_far, pdf_samples, stratified_samples, volume_render
+from mocapd.fitting.anerf.render import (
+    cylinder_near_far,
+    pdf_samples,
+    stratified_samples,
+    volume_render,
+)
 from mocapd.fitting.anerf.scene import RefineScene, dilate, pixel_rays
 
 log = logging.getLogger(__name__)
@@ -143,7 +154,7 @@ class ANeRFTrainer:
         # ---- data on the device
         self.images = torch.as_tensor(scene.images, device=dev)  # uint8 (F, C, H, W, 3)
         self.bg = torch.as_tensor(scene.background, device=dev)  # uint8 (C, H, W, 3)
-        origins, dirs = zip(*(pixel_rays(c) for c in scene.cameras))
+        origins, dirs = zip(*(pixel_rays(c) for c in scene.cameras), strict=False)
         self.origins = torch.as_tensor(np.stack(origins), dtype=torch.float32, device=dev)
         self.dirs = torch.as_tensor(np.stack(dirs), dtype=torch.float32, device=dev)
         m = np.stack([dilate(scene.masks[f], s.mask_dilate_px) for f in range(F)]) & scene.valid[:, :, None, None]
@@ -234,7 +245,7 @@ class ANeRFTrainer:
     # ------------------------------------------------------------ one step
     def train_step(self) -> dict:
         s = self.s
-        F, C = self.scene.n_frames, self.scene.n_cameras
+        _F, C = self.scene.n_frames, self.scene.n_cameras
         H, W = self.scene.hw
         idx = torch.randint(0, self.pix.numel(), (s.n_rays,), generator=self.gen, device=self.dev)
         flat = self.pix[idx]
@@ -349,7 +360,7 @@ class ANeRFTrainer:
             self.trans.copy_(st["trans"])
         self.opt_net.load_state_dict(st["opt_net"])
         self.opt_pose.load_state_dict(st["opt_pose"])
-        for p, g in zip((self.rot6d, self.trans), st["pose_grad"]):
+        for p, g in zip((self.rot6d, self.trans), st["pose_grad"], strict=False):
             p.grad = None if g is None else g.clone()
         self.gen.set_state(st["gen"].cpu() if self.dev.type == "cpu" else st["gen"])
         self.step = int(st["step"])
