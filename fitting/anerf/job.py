@@ -213,7 +213,9 @@ def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | N
                                      max_frames=getattr(cfg, "max_frames", None))
     dev = pick_device(device or cfg.device)
     if dev.type == "cpu":
-        torch.set_num_threads(max(1, min(torch.get_num_threads(), os.cpu_count() or 1)))
+        # half the cores: a background job shares the machine (and on 2 cores one
+        # thread is faster than two fighting the realtime path for them)
+        torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))
     trainer = ANeRFTrainer(scene, settings, out, device=dev, progress=progress)
     rep = trainer.train(show_progress=show_progress, stop_at=stop_at)
     if not rep.get("iters"):
