@@ -80,8 +80,12 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
                 continue  # poses in another camera's frame: that view cannot be used
             cm = _identity_camera(cm)
         w, h = frames[0].size_wh
-        s = min(1.0, max_side / max(w, h))
-        cams.append(scale_camera(cm, s, (max(1, round(w * s)), max(1, round(h * s)))))
+        if cm.size_wh != (w, h):
+            cm = scale_camera(cm, 1.0, (w, h))
+        if not cams:  # every view is resized to the first view's working size
+            s = min(1.0, max_side / max(w, h))
+            size = (max(1, round(w * s)), max(1, round(h * s)))
+        cams.append(scale_camera(cm, 1.0, size))
         per_cam.append(frames)
     if not cams:
         raise RecordingError(f"{path}: poses are in {frame_kind}, which no camera matches")

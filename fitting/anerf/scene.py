@@ -106,16 +106,18 @@ class RefineScene:
 
 # ------------------------------------------------------------------ helpers
 def scale_camera(cam: CameraModel, s: float, size_wh: tuple[int, int] | None = None) -> CameraModel:
-    """The same camera at an image resized by s (pixel centres kept: u' = s(u + ½) − ½)."""
-    K = cam.K.copy()
-    K[0, 0] *= s
-    K[1, 1] *= s
-    K[0, 1] *= s
-    K[0, 2] = s * (K[0, 2] + 0.5) - 0.5
-    K[1, 2] = s * (K[1, 2] + 0.5) - 0.5
+    """The same camera at an image resized by s (pixel centres kept: u' = s(u + ½) − ½).
+    With size_wh, x and y are scaled by size_wh / cam.size_wh exactly (s is then unused)."""
     if size_wh is None:
         size_wh = (round(cam.size_wh[0] * s), round(cam.size_wh[1] * s))
-    return CameraModel(cam.name, K, cam.dist, size_wh, cam.R, cam.t)
+    sx, sy = size_wh[0] / cam.size_wh[0], size_wh[1] / cam.size_wh[1]
+    K = cam.K.copy()
+    K[0, 0] *= sx
+    K[0, 1] *= sx
+    K[1, 1] *= sy
+    K[0, 2] = sx * (K[0, 2] + 0.5) - 0.5
+    K[1, 2] = sy * (K[1, 2] + 0.5) - 0.5
+    return CameraModel(cam.name, K, cam.dist, (int(size_wh[0]), int(size_wh[1])), cam.R, cam.t)
 
 
 def pixel_rays(cam: CameraModel) -> tuple[np.ndarray, np.ndarray]:
