@@ -258,12 +258,13 @@ class Refiner:
 
     # -------------------------------------------------------------- solvers
     def solve_lm(self, init: FitState, fd: FrameData, iters: int = 5, lam: float = 1e-2,
-                 max_step: float = 0.3):  # fmt: skip
+                 max_step: float = 0.3, tol: float = 0.0):  # fmt: skip
         """Levenberg-Marquardt from ``init``; returns (FitState, RefineInfo).
 
         Marquardt damping (``lam`` x diag), /3 on success, x8 on failure; no joint
         turns by more than ``max_step`` rad in one step (fewer rejected first steps
-        from KAMA)."""
+        from KAMA). ``tol`` > 0 stops early once an accepted step lowers the cost by less
+        than that fraction."""
         x = self.pack(init)
         bf = init.betas
         cost, H, g = self.evaluate(x, fd, bf)
@@ -296,10 +297,13 @@ class Refiner:
             xn[self._i_s] = max(xn[self._i_s], 1e-3)
             cn, Hn, gn = self.evaluate(xn, fd, bf)
             if cn < cost:
+                done = cost - cn < tol * cost
                 x, cost, H, g = xn, cn, Hn, gn
                 fk = self._last_fk
                 lam = max(lam / 3.0, 1e-7)
                 acc += 1
+                if done:  # converged: the last step gained less than tol
+                    break
             else:
                 lam = min(lam * 8.0, 1e8)
         self.last_fk = fk  # kinematics (model-space keypoints, joints) of the returned state

@@ -37,6 +37,9 @@ REINIT_RMS_M = 0.06
 # With a free shape, the betas are refined per frame for this many tracked frames; then the
 # median of those is kept fixed (a person's shape does not change; the fit gets cheaper).
 SHAPE_FRAMES = 30
+# LM stops early when an accepted step lowers the cost by less than this fraction (a warm
+# start often converges in 2-3 iterations; same accuracy on bench/fitting.py's motions).
+LM_TOL = 0.01
 
 
 def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03) -> list[View]:
@@ -117,7 +120,7 @@ class StreamingFitter:
             return init, None
         ref = self._refiner_fixed if (self._shape_fixed and self._refiner_fixed) else self.refiner
         if c.solver == "lm":
-            st = ref.solve_lm(init, fd, iters=c.iters)[0]
+            st = ref.solve_lm(init, fd, iters=c.iters, tol=LM_TOL)[0]
         else:
             st = ref.solve_adam(init, fd, iters=c.iters, lr=c.lr)[0]
         return st, ref.last_fk
