@@ -74,7 +74,10 @@ class BlazePoseDetector:
         prov = [p for p in (providers or ["CPUExecutionProvider"]) if p in avail] or [
             "CPUExecutionProvider"
         ]
-        self.sess = ort.InferenceSession(str(onnx_path), sess_options=so, providers=prov)
+        try:
+            self.sess = ort.InferenceSession(str(onnx_path), sess_options=so, providers=prov)
+        except Exception as e:  # onnxruntime raises its own exception types
+            raise ModelError(f"cannot load detector model {onnx_path}: {e}") from e
         self.size = int(cfg.get("size", 224))
         self.input = cfg.get("input", "input_1")
         names = [o.name for o in self.sess.get_outputs()]

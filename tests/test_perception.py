@@ -413,3 +413,12 @@ def test_keypoints_verb_adapts_the_calibration_to_the_frame_size(tmp_path):
     np.testing.assert_allclose(half.K[:2], cam.K[:2] * 0.5, atol=0.5)
     with pytest.raises(ConfigError, match="calib.toml.*1920x1080.*640x640"):
         _camera_model(args, "cam01", (640, 640))
+
+
+def test_unloadable_detector_model_is_a_model_error(tmp_path):
+    from mocapd.fitting.detector import BlazePoseDetector
+
+    bad = tmp_path / "det.onnx"
+    bad.write_bytes(b"not an onnx model")
+    with pytest.raises(ModelError, match="det.onnx"):
+        BlazePoseDetector(bad, {})
