@@ -158,3 +158,24 @@ def test_prior_normal_terms_match_residual_jacobian():
         JJ = (J.T @ J).reshape(24, 3, 24, 3)
         blocks = np.stack([JJ[j, :, j, :] for j in pr.joints])
         np.testing.assert_allclose(H, blocks, atol=1e-10)
+
+
+def test_fast_rotation_paths_match_rotations_module():
+    """The hot-path specialisations agree with fitting.rotations (and Jr with finite differences)."""
+    from mocapd.fitting.kama import log_rotmat
+    from mocapd.fitting.kinematics import exp_and_right_jacobian
+    from mocapd.fitting.rotations import rotmat_to_rotvec
+
+    rng = np.random.default_rng(8)
+    aa = rng.normal(size=(300, 3))
+    aa *= (rng.uniform(0, np.pi - 1e-4, 300) / np.linalg.norm(aa, axis=1))[:, None]
+    aa[:3] *= 1e-7
+    aa[3] = [np.pi - 1e-5, 0, 0]  # near pi: falls back to rotations.rotmat_to_rotvec
+    R, Jr = exp_and_right_jacobian(aa)
+    np.testing.assert_allclose(R, rotvec_to_rotmat(aa), atol=1e-13)
+    np.testing.assert_allclose(log_rotmat(R), rotmat_to_rotvec(R), atol=1e-9)
+    # exp(a + d) = exp(a) exp(Jr d)
+    d = 1e-6 * rng.normal(size=(300, 3))
+    lhs = rotvec_to_rotmat(aa + d)
+    rhs = R @ rotvec_to_rotmat(np.einsum("nij,nj->ni", Jr, d))
+    np.testing.assert_allclose(lhs, rhs, atol=1e-11)
