@@ -256,20 +256,25 @@ def test_shipped_keypoint_model_sees_the_synthetic_body():
 
 
 # ------------------------------------------------------------- video reader
-def test_video_reader_every_nth_frame_and_clear_errors(tmp_path):
-    """The one frame-by-frame video reader (camera source, calibration, keypoints verb)."""
+def _write_video(path, n: int, fps: float, step: int):
+    """A small MJPG file of ``n`` flat frames, frame i of grey level ``step * i``."""
     import cv2
 
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write video")
+    for i in range(n):
+        vw.write(np.full((48, 64, 3), step * i, np.uint8))
+    vw.release()
+    return path
+
+
+def test_video_reader_every_nth_frame_and_clear_errors(tmp_path):
+    """The one frame-by-frame video reader (camera source, calibration, keypoints verb)."""
     from mocapd.daemon.errors import DeviceNotAvailable
     from mocapd.drivers.cameras.cv2_capture import VideoReader, list_images
 
-    path = tmp_path / "v.avi"
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (64, 48))
-    if not vw.isOpened():
-        pytest.skip("this OpenCV build cannot write video")
-    for i in range(10):
-        vw.write(np.full((48, 64, 3), 20 * i, np.uint8))
-    vw.release()
+    path = _write_video(tmp_path / "v.avi", 10, 20.0, 20)
     with VideoReader(path) as r:
         assert r.fps == pytest.approx(20.0) and r.frame_count == 10
         rows = list(r)
@@ -293,15 +298,7 @@ def test_video_reader_every_nth_frame_and_clear_errors(tmp_path):
 def test_slow_video_at_recorded_timing_is_not_a_failing_camera(tmp_path):
     """Frames further apart than read_timeout_s (a slow or time-lapse file played at its
     recorded timing) are waited for: no failure, no reopen from the first frame."""
-    import cv2
-
-    path = tmp_path / "slow.avi"
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 5.0, (64, 48))
-    if not vw.isOpened():
-        pytest.skip("this OpenCV build cannot write video")
-    for i in range(4):
-        vw.write(np.full((48, 64, 3), 60 * i, np.uint8))
-    vw.release()
+    path = _write_video(tmp_path / "slow.avi", 4, 5.0, 60)
     cfg = CameraConfig(name="v", kind="video", path=str(path), realtime=True, read_timeout_s=0.05)
     got = []
     with open_camera(cfg) as cam:
