@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     from mocapd.drivers.cameras.cv2_capture import VideoReader
     from mocapd.drivers.frame import Frame
     from mocapd.fitting.detector import BlazePoseDetector
-    from mocapd.fitting.lifting import lift
+    from mocapd.fitting.lifting import lift, reference_bone_lengths
     from mocapd.fitting.perception import PersonKeypointDetector
 
     try:
@@ -52,6 +52,7 @@ def main(argv=None) -> int:
         return 1
     cams = import_qca(demo / "calibration" / "Calib.qca.txt")
     cfg = ModelConfig(intra_op_threads=args.threads, warmup_runs=3)
+    reference_bone_lengths()  # loads the body model once, outside the timed lift of frame 0
     rows = {s: [] for s in STEPS}
     totals = []
     cpu = []
