@@ -318,6 +318,7 @@ class _Dispatcher:
     def __init__(self):
         self.frame: list[Callable] = []
         self.keypoint: list[Callable] = []
+        self.view: list[Callable] = []
         self.pose: list[Callable] = []
         self.box: KeyedMailbox = KeyedMailbox("listeners")
         self.errors = 0
@@ -325,7 +326,7 @@ class _Dispatcher:
 
     @property
     def active(self) -> bool:
-        return bool(self.frame or self.keypoint or self.pose)
+        return bool(self.frame or self.keypoint or self.view or self.pose)
 
     def start(self) -> None:
         self._t = threading.Thread(target=self._run, name="listeners", daemon=True)
@@ -345,10 +346,10 @@ class _Dispatcher:
                 break
             for key, val in items.items():
                 kind = key.split(":", 1)[0]
-                fns = {"frame": self.frame, "kp": self.keypoint, "pose": self.pose}[kind]
+                fns = {"frame": self.frame, "kp": self.keypoint, "view": self.view, "pose": self.pose}[kind]
                 for fn in list(fns):
                     try:
-                        fn(*val) if kind == "kp" else fn(val)
+                        fn(*val) if kind in ("kp", "view") else fn(val)
                     except Exception as e:
                         self.errors += 1
                         if self.errors <= 5:
@@ -512,6 +513,7 @@ class _CameraWorker:
             dt = time.perf_counter() - t0
             trace.stages_ms["perception"] = dt * 1e3
             p.metrics.stage("perception", dt)
+            p._dispatch.offer(f"view:{self.name}", (f, kp))
             if kp is not None:
                 p._dispatch.offer(f"kp:{self.name}", (self.name, kp))
                 if p._recorder is not None:
@@ -637,6 +639,12 @@ class Pipeline:
     def add_keypoint_listener(self, fn: Callable) -> None:
         """``fn(camera, Keypoints2p5D)`` for each camera's keypoints (latest value)."""
         self._dispatch.keypoint.append(fn)
+
+    def add_view_listener(self, fn: Callable) -> None:
+        """``fn(Frame, Keypoints2p5D | None)``: each perceived frame with its own keypoints
+        (None: no person), latest per camera. The preview draws these, so keypoints are
+        never drawn over another frame than their own."""
+        self._dispatch.view.append(fn)
 
     def add_pose_listener(self, fn: Callable) -> None:
         """``fn(BodyPose)`` for every published pose (latest value)."""
@@ -1038,7 +1046,6 @@ class Pipeline:
             item.trace.stages_ms["filter"] = (t2 - t1) * 1e3
             e2e_ms = None
             if out is not None:
-                out = dataclasses.replace(out, timings_ms=dict(item.trace.stages_ms))
                 if self.lossless:
                     # frames wait for a free slot on purpose (backpressure): count the
                     # processing path without queueing (slowest view's perception +
@@ -1048,6 +1055,8 @@ class Pipeline:
                                                                          + st.get("fusion", 0.0)) * 1e-3
                 else:  # live: from capture (or from the read, for files with their own time)
                     e2e = (time.monotonic_ns() - item.trace.start_ns) * 1e-9
+                # the pose carries its stage times and its end-to-end latency (ms)
+                out = dataclasses.replace(out, timings_ms={**item.trace.stages_ms, "e2e": e2e * 1e3})
                 try:
                     self._fanout.publish(out)
                 except Exception as e:

@@ -32,6 +32,7 @@ import logging
 import mimetypes
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from http import HTTPStatus
 from pathlib import Path
@@ -43,6 +44,8 @@ from mocapd.fitting.types import HALPE_BONES, SMPL_PARENTS
 
 log = logging.getLogger(__name__)
 STATIC = Path(__file__).resolve().parent / "static"
+MATCH_WAIT_S = 1.0  # a view waits at most this long for its pose, then goes out with the newest
+MATCH_TOL_NS = 8_000_000  # a pose within 8 ms of a frame's capture time was fitted from it (< 1/2 frame at 60 fps)
 
 
 class _Client:
@@ -81,7 +84,11 @@ class PreviewServer:
         self._stop = threading.Event()
         self._ready = threading.Event()
         self._lock = threading.Lock()
-        self._frames: dict[str, tuple] = {}  # camera -> (frame, kp2d) latest, not yet encoded
+        # A perceived frame goes out with its own keypoints and with the pose fitted from it
+        # (matched by capture time) once that pose is there, or after MATCH_WAIT_S. Only the
+        # newest view per camera is held: a full-size frame is megabytes.
+        self._views: dict[str, tuple] = {}  # camera -> (arrival_s, Frame, Keypoints2p5D | None)
+        self._poses: deque = deque(maxlen=64)
         self._last_pose = None
         self._pose_scheduled = False  # one pending hand-over to the server loop at most
         self._wake = threading.Event()
@@ -123,22 +130,21 @@ class PreviewServer:
         self.stop()
 
     # ------------------------------------------------------------ publish (any thread, O(1))
-    def publish_frame(self, frame, keypoints=None) -> None:
-        """Latest frame of a camera (and its 2D keypoints, if any)."""
+    def publish_view(self, frame, keypoints=None) -> None:
+        """A camera's newest perceived frame with its own 2D keypoints (None: no person).
+        Wire it to ``Pipeline.add_view_listener``."""
         with self._lock:
-            self._frames[frame.camera] = (frame, keypoints)
+            self._views[frame.camera] = (time.monotonic(), frame, keypoints)
         self._wake.set()
 
-    def publish_keypoints(self, camera: str, keypoints) -> None:
-        with self._lock:
-            if camera in self._frames:
-                f, _ = self._frames[camera]
-                self._frames[camera] = (f, keypoints)
+    publish_frame = publish_view  # a frame without keypoints is a view with none
 
     def publish_pose(self, pose) -> None:
         """Latest pose; sent at full rate, but a busy server loop gets only the newest
         (at most one hand-over is pending, so nothing queues up behind a stalled loop)."""
         self._last_pose = pose
+        self._poses.append(pose)
+        self._wake.set()
         loop = self._loop
         if loop is None or self._stop.is_set():
             return
@@ -242,9 +248,8 @@ class PreviewServer:
 
     @staticmethod
     def _pose_msg(pose) -> str:
+        # the pipeline's own end-to-end measure (capture times may be a file's clock)
         lat = pose.timings_ms.get("e2e") if isinstance(pose.timings_ms, dict) else None
-        if lat is None and pose.timestamp_ns:
-            lat = (time.monotonic_ns() - pose.timestamp_ns) / 1e6
         return json.dumps({
             "type": "pose", "t_ns": int(pose.timestamp_ns), "seq": int(pose.seq), "tracking": pose.tracking,
             "frame": pose.frame, "joints": np.round(pose.joints_m, 4).tolist(),
@@ -266,22 +271,44 @@ class PreviewServer:
         self.stats["poses_sent"] += 1
 
     # ------------------------------------------------------------ encoder thread
+    def _pose_near(self, t_ns: int):
+        best = None
+        for p in list(self._poses):
+            d = abs(int(p.timestamp_ns) - t_ns)
+            if d <= MATCH_TOL_NS and (best is None or d < best[0]):
+                best = (d, p)
+        return None if best is None else best[1]
+
+    def _take_ready(self) -> dict:
+        """Per camera, the newest view if it is ready: no person in it, its pose has
+        arrived, or it has waited MATCH_WAIT_S (then the newest pose is drawn)."""
+        now = time.monotonic()
+        out = {}
+        with self._lock:
+            for cam, (arrived, f, kp) in list(self._views.items()):
+                pose = self._pose_near(int(f.timestamp_ns))
+                if kp is None or pose is not None or now - arrived > MATCH_WAIT_S:
+                    out[cam] = (f, kp, pose if pose is not None else self._last_pose)
+                    del self._views[cam]
+        return out
+
     def _encode_loop(self) -> None:
         next_t = 0.0
         while not self._stop.is_set():
-            self._wake.wait(timeout=0.5)
+            self._wake.wait(timeout=0.1)
             self._wake.clear()
             now = time.monotonic()
             if now < next_t:
                 self._stop.wait(next_t - now)
-            next_t = time.monotonic() + self.jpeg_period_s
-            with self._lock:
-                todo, self._frames = self._frames, {}
-            if not todo or not self._clients:
+            todo = self._take_ready()
+            if not todo:
                 continue
-            for cam, (frame, kp) in todo.items():
+            next_t = time.monotonic() + self.jpeg_period_s
+            if not self._clients:
+                continue
+            for cam, (frame, kp, pose) in todo.items():
                 try:
-                    msg = self._frame_msg(frame, kp, self._last_pose)
+                    msg = self._frame_msg(frame, kp, pose)
                 except Exception:  # noqa: BLE001 - one bad frame must not end the preview
                     log.exception("preview: cannot encode a frame of %s", cam)
                     continue

@@ -193,8 +193,7 @@ class Service:
     def _build(self, cfg: Config) -> Pipeline:
         p = Pipeline(cfg, self.components)
         if self.preview is not None:
-            p.add_frame_listener(self.preview.publish_frame)
-            p.add_keypoint_listener(self.preview.publish_keypoints)
+            p.add_view_listener(self.preview.publish_view)
             p.add_pose_listener(self.preview.publish_pose)
         p.start()
         if self.estop_latched:

@@ -231,3 +231,33 @@ def test_page_reconnects_after_server_restart(browser):
         browser.wait_for("document.getElementById('conn').textContent === 'live'", timeout=20)
     finally:
         s2.stop()
+
+
+def test_view_goes_out_with_its_own_keypoints_and_pose(server):
+    """As in the daemon: the perceived frame comes with its keypoints; its pose comes later."""
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
+        recv_type(ws, "hello")
+        f, kp = frame_and_kp()
+        old = pose(seq=2, arm=1.0)  # the pose of an earlier frame: must not be drawn on this one
+        server.publish_pose(BodyPose(f.timestamp_ns - 17_000_000, old.pose_aa, old.betas, old.trans_m, 1.0,
+                                     old.joints_m, old.keypoints_m, frame="camera:cam0", seq=2))
+        recv_type(ws, "pose")
+        server.publish_view(f, kp)
+        time.sleep(0.2)  # fitting takes its time
+        p = pose(seq=3)
+        server.publish_pose(BodyPose(f.timestamp_ns, p.pose_aa, p.betas, p.trans_m, 1.0, p.joints_m,
+                                     p.keypoints_m, frame="camera:cam0", seq=3, timings_ms={"e2e": 42.0}))
+        assert recv_type(ws, "pose")["latency_ms"] == 42.0
+        fr = recv_type(ws, "frame")
+        assert fr["t_ns"] == f.timestamp_ns and fr["kp"][0] == [100.0, 100.0, 1.0]
+        left_wrist = CAM.project_cam(p.joints_m[20])
+        assert fr["skeleton"][20] == pytest.approx(left_wrist.tolist(), abs=0.1)
+        # a view with no person goes out at once; one whose pose never comes, after a bounded wait
+        f2 = Frame("cam0", f.image_bgr, f.timestamp_ns + 10**9, camera_model=CAM)
+        server.publish_view(f2, None)
+        fr2 = recv_type(ws, "frame", timeout=3)
+        assert fr2["t_ns"] == f2.timestamp_ns and fr2["kp"] is None
+        f3 = Frame("cam0", f.image_bgr, f.timestamp_ns + 2 * 10**9, camera_model=CAM)
+        server.publish_view(f3, kp)
+        fr3 = recv_type(ws, "frame", timeout=5)
+        assert fr3["t_ns"] == f3.timestamp_ns and fr3["kp"][0][2] == 1.0
