@@ -131,3 +131,53 @@ def test_replay_of_a_recording_gives_back_its_frames(tmp_path):
     b = results_to_arrays(second.results, second.cameras)
     assert np.array_equal(np.diff(a["timestamps_ns"]), np.diff(b["timestamps_ns"]))
     assert (b["tracking"] == "tracking").all()
+
+
+def test_replay_feeds_the_preview_page_frames_with_their_camera_and_poses(tmp_path):
+    """`mocapd replay --preview`: the page's feed gets each camera's perceived frames with
+    their own keypoints and the fitted poses."""
+    import json
+    import threading
+    import time
+
+    from websockets.sync.client import connect
+
+    from mocapd.daemon.preview import PreviewServer
+
+    rig = FakeRig(fps=60, n_frames=40, file_time=True)
+    cfg = replay_config(_videos(tmp_path, 2), outputs=False)
+    calib = calibration_for([c.name for c in cfg.cameras])
+    preview = PreviewServer(port=0, jpeg_fps=200).start()
+    got = {"frame": {}, "pose": 0}
+    try:
+        with connect(f"ws://127.0.0.1:{preview.port}/ws") as ws:
+            stop = threading.Event()
+
+            def read():
+                while not stop.is_set():
+                    try:
+                        m = json.loads(ws.recv(timeout=0.2))
+                    except TimeoutError:
+                        continue
+                    except Exception:  # noqa: BLE001 - closed
+                        return
+                    if m["type"] == "frame":
+                        got["frame"][m["camera"]] = m
+                    elif m["type"] == "pose":
+                        got["pose"] += 1
+
+            t = threading.Thread(target=read, daemon=True)
+            t.start()
+            run_replay(cfg, fast=True, calibration=calib, preview=preview,
+                       components=make_components(rig, [FakeSink(queue_len=100)]))
+            deadline = time.monotonic() + 5
+            while (len(got["frame"]) < 2 or got["pose"] == 0) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            stop.set()
+            t.join(2)
+    finally:
+        preview.stop()
+    assert set(got["frame"]) == {c.name for c in cfg.cameras}
+    for m in got["frame"].values():
+        assert m["kp"] is not None and len(m["kp"]) == 26 and m["jpeg_b64"]
+    assert got["pose"] > 0
