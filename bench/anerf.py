@@ -34,12 +34,12 @@ ROOT = Path(__file__).resolve().parents[1]
 PRESETS = {
     "cpu": {
         "synthetic": {"frames": 6, "size": 64, "views": [1, 3], "iters": 500},
-        "demo": {"frames": 12, "max_side": 128, "iters": 500},
+        "demo": {"frames": 12, "max_side": 256, "iters": 800, "train": {"pose_start": 400}},
         "train": {"n_rays": 256, "n_coarse": 24, "n_fine": 8, "pose_start": 250, "render_every": 250, "ckpt_every": 100},
     },
     "gpu": {
-        "synthetic": {"frames": 30, "size": 256, "views": [1, 4], "iters": 3000},
-        "demo": {"frames": 100, "max_side": 480, "iters": 3000},
+        "synthetic": {"frames": 30, "size": 256, "views": [1, 4], "iters": 2500},
+        "demo": {"frames": 100, "max_side": 480, "iters": 2500},
         "train": {"pose_start": 1000, "render_every": 1000, "ckpt_every": 500},
     },
 }
@@ -174,7 +174,8 @@ def run_demo(preset: str, out: Path, device: str, recording: Path | None = None)
     held = names[-1]
     body = load_body_model("open")
     cfg = RefineConfig(preset=preset, device=device)
-    s, max_side = settings_from_config(cfg, **P["train"], iters=P["demo"]["iters"], max_side=P["demo"]["max_side"])
+    train = dict(P["train"], **P["demo"].get("train", {}))
+    s, max_side = settings_from_config(cfg, **train, iters=P["demo"]["iters"], max_side=P["demo"]["max_side"])
     scene = scene_from_recording(rec_path, cfg, max_side, body=body, max_frames=P["demo"]["frames"],
                                  cameras=[n for n in names if n != held])
     d = out / "demo"

@@ -83,3 +83,26 @@ def test_toy_refinement_loss_falls_and_pose_error_drops(tmp_path):
     assert j_after < 0.8 * j_before, (j_before, j_after)
     assert (tmp_path / "report.json").exists() and (tmp_path / "renders" / "final.png").exists()
     assert np.isfinite(rep["psnr_box_db"]) and rep["pose_change"]["mean_trans_mm"] > 5
+
+
+def test_settings_follow_preset_then_config_then_overrides():
+    from mocapd.daemon.config import RefineConfig
+    from mocapd.fitting.anerf.trainer import settings_from_config
+
+    s, side = settings_from_config(RefineConfig(preset="gpu"))
+    assert (s.arch, s.n_coarse, s.n_fine, side) == ("paper", 64, 16, PRESETS["gpu"]["max_side"])
+    assert (s.cutoff_t_m, s.tau_start, s.tau_max, s.dist_freqs, s.ray_freqs, s.code_size) == (0.5, 20, 2000, 7, 4, 16)
+    s, side = settings_from_config(RefineConfig(preset="gpu", arch="small", iters=10, max_side=64), n_rays=8)
+    assert (s.arch, s.iters, s.n_rays, side) == ("small", 10, 8, 64)
+
+
+def test_gpu_preset_network_runs_a_step_on_cpu(tmp_path):
+    """The paper's 8×256 network with 64 + 16 samples (the GPU preset), a few rays."""
+    from mocapd.daemon.config import RefineConfig
+    from mocapd.fitting.anerf.trainer import settings_from_config
+
+    scene, _, _ = make_toy_scene(n_frames=2, n_cameras=1, size_wh=(16, 16))
+    s, _ = settings_from_config(RefineConfig(preset="gpu"), n_rays=16, render_every=0)
+    tr = ANeRFTrainer(scene, s, tmp_path)
+    rec = tr.train_step()
+    assert np.isfinite(rec["loss"]) and len(tr.coarse.trunk) == 8
