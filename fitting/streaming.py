@@ -42,14 +42,15 @@ SHAPE_FRAMES = 30
 LM_TOL = 0.01
 
 
-def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03) -> list[View]:
+def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
+              min_conf: float = 0.0) -> list[View]:  # fmt: skip
     """The L2D views of a frame: each camera of ``kp.cameras`` with a CameraModel in
     ``cameras``; observed pixels undistorted; extrinsics from ``kp.frame`` to the camera.
 
     A 2D keypoint farther than ``gate_frac`` x the image's long side (50 px when the
     camera has no image size) from the projection of its own 3D keypoint is not used:
     views that the triangulation outvoted (a left/right swap, a wrong person) must not
-    pull the fit."""
+    pull the fit. 2D confidences at or below ``min_conf`` count as missing."""
     if not cameras or kp.uv_px is None or not kp.cameras:
         return []
     if kp.frame == "world":
@@ -65,7 +66,8 @@ def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03) ->
         cam = cameras.get(name)
         if cam is None:
             continue
-        conf = np.where(np.isfinite(kp.uv_px[i]).all(-1), kp.uv_conf[i], 0.0)
+        ok = np.isfinite(kp.uv_px[i]).all(-1) & np.isfinite(kp.uv_conf[i])
+        conf = np.where(ok & (kp.uv_conf[i] > min_conf), np.clip(kp.uv_conf[i], 0.0, 1.0), 0.0)
         uv = np.where(np.isfinite(kp.uv_px[i]), kp.uv_px[i], 0.0)
         n = cam.undistort_points(uv)  # normalised (x/z, y/z)
         uv_u = (np.concatenate([n, np.ones((n.shape[0], 1))], -1) @ cam.K.T)[:, :2]
@@ -157,7 +159,7 @@ class StreamingFitter:
                 np.zeros((N_JOINTS, 3)), self._betas.copy(), 1.0, np.zeros(3)
             )
             return self._pose(kp, st, "lost", {"fit": (time.perf_counter() - t0) * 1e3})
-        views = views_for(kp, cameras)
+        views = views_for(kp, cameras, min_conf=self.cfg.min_conf)
         timings: dict = {}
         tracking = "tracking"
         warm = self._prev is not None and not self._lost
