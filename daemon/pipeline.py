@@ -463,6 +463,9 @@ class _CameraWorker:
                     log.debug("camera %s: frame out of order dropped", self.name)
                     continue
                 self.last_ts = f.timestamp_ns
+                cm = p.calibration.get(self.name)
+                if cm is not None and cm.size_wh != f.size_wh:
+                    p._adapt_calibration(self.name, f.size_wh)
                 backoff = 0.1  # frames flow again
                 now = time.monotonic_ns()
                 self.frames += 1
@@ -583,6 +586,7 @@ class Pipeline:
         self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
+        self._calib_lock = threading.Lock()
         self.workers = {c.name: _CameraWorker(self, c, self.calibration.get(c.name)) for c in cfg.cameras}
         self._src_alive = set(self.workers)
         self._sync_box: KeyedMailbox = KeyedMailbox("sync", lossless=lossless)  # one slot per camera
@@ -612,6 +616,27 @@ class Pipeline:
         if self.comp.load_calibration is None:
             raise MocapError("no calibration loader available")
         return self._match_calibration(self.comp.load_calibration(path))
+
+    def _adapt_calibration(self, name: str, size_wh: tuple[int, int]) -> None:
+        """A camera delivers frames of another size than it was calibrated at: adapt the
+        calibration once (resolution change or a small crop, CameraModel.for_image_size);
+        if that is impossible, say so and use the camera uncalibrated (FOV, no extrinsics)."""
+        with self._calib_lock:
+            cm = self.calibration.get(name)
+            if cm is None or cm.size_wh == tuple(size_wh):
+                return
+            try:
+                new = cm.for_image_size(size_wh)
+            except ValueError as e:
+                log.error("calibration of camera %s does not fit its frames (%s): using it uncalibrated", name, e)
+                new = None
+            calib = dict(self.calibration)  # readers keep a consistent snapshot
+            if new is None:
+                calib.pop(name)
+            else:
+                log.info("camera %s: calibration %dx%d adapted to %dx%d frames", name, *cm.size_wh, *size_wh)
+                calib[name] = new
+            self.calibration = calib
 
     def _match_calibration(self, cams: dict) -> dict:
         if not cams:
@@ -980,7 +1005,10 @@ class Pipeline:
         # best single view: most confident keypoints, then the highest total confidence
         name = max(good, key=lambda k: (_n_good(good[k].conf, self.cfg.fitting.min_conf), float(good[k].conf.sum()), k))
         cm = self._camera_model(name, present[name])
-        kp3 = self.comp.lift(good[name], cm, depth_m=getattr(present[name].frame, "depth_m", None))
+        det = self.workers[name].detector if name in self.workers else None
+        kp3 = self.comp.lift(good[name], cm, scale_m=self.cfg.model.stature_m,
+                             depth_m=getattr(present[name].frame, "depth_m", None),
+                             depth_unit=getattr(det, "depth_unit", "pixels"))
         if self.multiview and name in self.calibration:
             # keep the world frame while the other views are missing
             kp3 = dataclasses.replace(kp3, xyz_m=cm.cam_to_world(kp3.xyz_m), frame="world")

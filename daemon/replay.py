@@ -137,6 +137,7 @@ class ReplayRun:
     summary: dict  # metrics.summary(): {stage: {p50, p99, count}}
     recording: Path | None = None
     extra: dict = field(default_factory=dict)
+    calibration: dict = field(default_factory=dict)  # as used: adapted to the frames' sizes
 
     @property
     def frames(self) -> int:
@@ -242,7 +243,8 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         pipe.stop(timeout=cfg.daemon.shutdown_timeout_s + (30.0 if fast else 0.0))
     wall = time.perf_counter() - t0
     return ReplayRun(results, [c.name for c in cfg.cameras], wall, pipe.stats(), pipe.metrics.summary(),
-                     getattr(pipe, "recording_file", None), {"multiview": pipe.multiview, "lossless": fast})
+                     getattr(pipe, "recording_file", None), {"multiview": pipe.multiview, "lossless": fast},
+                     dict(pipe.calibration))
 
 
 def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:

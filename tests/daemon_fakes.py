@@ -126,7 +126,7 @@ class FakeDetector:
         pass
 
 
-def fake_lift(kp, camera, scale_m=None, root_depth_m=None, depth_m=None):
+def fake_lift(kp, camera, scale_m=None, root_depth_m=None, depth_m=None, depth_unit="pixels"):
     n = camera.undistort_points(kp.uv_px)
     xyz = np.concatenate([n * 3.0, np.full((26, 1), 3.0)], axis=1)
     return Keypoints3D(kp.timestamp_ns, xyz, kp.conf, frame=f"camera:{kp.camera}")

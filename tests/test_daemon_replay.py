@@ -181,3 +181,22 @@ def test_replay_feeds_the_preview_page_frames_with_their_camera_and_poses(tmp_pa
     for m in got["frame"].values():
         assert m["kp"] is not None and len(m["kp"]) == 26 and m["jpeg_b64"]
     assert got["pose"] > 0
+
+
+def test_calibration_made_at_another_size_is_adapted_to_the_frames(tmp_path):
+    """The Pose2Sim rig was calibrated 1088 px wide, its videos are 1080: K is kept, the
+    size follows the frames (a small crop); a calibration that cannot fit is dropped, loudly."""
+    from daemon_fakes import H, W
+
+    rig = FakeRig(fps=60, n_frames=10, file_time=True)
+    cfg = replay_config(_videos(tmp_path, 2), outputs=False)
+    names = [c.name for c in cfg.cameras]
+    calib = calibration_for(names)
+    calib[names[0]] = calib[names[0]].with_intrinsics(size_wh=(W + 1, H))     # small crop (< 2 %)
+    calib[names[1]] = calib[names[1]].with_intrinsics(size_wh=(W * 3, H))     # cannot fit
+    run = run_replay(cfg, fast=True, calibration=calib, components=make_components(rig, [FakeSink(queue_len=100)]))
+    assert len(run.results) == 10
+    adapted = run.calibration
+    assert adapted[names[0]].size_wh == (W, H)
+    np.testing.assert_array_equal(adapted[names[0]].K, calib[names[0]].K)
+    assert names[1] not in adapted
