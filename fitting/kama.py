@@ -297,6 +297,8 @@ class Kama:
                 Wf.append(wf)
                 Wt.append(wt)
         self._alt_from, self._alt_to = np.array(Wf), np.array(Wt)
+        self._alt_diff = self._alt_to - self._alt_from
+        self._stages = [(st, np.array(st), self.parents[list(st)]) for st in _STAGES]
 
     def _shape(self, betas) -> tuple[ShapeState, np.ndarray]:
         key = b"" if betas is None else np.asarray(betas, np.float64).tobytes()
@@ -399,10 +401,10 @@ class Kama:
             G[j] = G[par[j]] @ Ls
         # 3. stages along the chain (parents final before each stage)
         kab_local = []
-        for stage in _STAGES:
+        for stage, st_idx, st_par in self._stages:
+            G[st_idx] = G[st_par]  # fallback: parent orientation (local zero)
             oc, rows = [], []
             for j in stage:
-                G[j] = G[par[j]]  # fallback: parent orientation (local zero)
                 if j in self._alts:
                     for pts, row in self._alts[j]:
                         if all(cl[i] > 0 for i in pts):
@@ -410,10 +412,9 @@ class Kama:
                             rows.append(row)
                             break
             if oc:
-                wf = self._alt_from[rows]
-                wt = self._alt_to[rows]
-                d_obs = (wt - wf) @ X
-                d_rest = (wt - wf) @ Xbar
+                wd = self._alt_diff[rows]
+                d_obs = wd @ X
+                d_rest = wd @ Xbar
                 good = np.einsum("ni,ni->n", d_obs, d_obs) > 1e-12
                 Gp = G[par[oc]]
                 # the observed bone in the (twist-free) parent frame; the swing onto it is
