@@ -336,11 +336,13 @@ class PreviewServer:
         cam = frame.camera_model
         if pose is not None and cam is not None and pose.is_finite():
             if pose.frame == f"camera:{frame.camera}":
-                uv = cam.project_cam(pose.joints_m)
+                X = np.asarray(pose.joints_m, np.float64)
             elif pose.frame == "world":
-                uv = cam.project(pose.joints_m)
+                X = cam.world_to_cam(pose.joints_m)
             else:
-                uv = None
+                X = None
+            # a body (partly) behind this camera cannot be drawn on it: OpenCV would mirror it
+            uv = cam.project_cam(X) if X is not None and (X[:, 2] > 0.05).all() else None
             if uv is not None and np.isfinite(uv).all():
                 skel = np.round(uv * s, 1).tolist()
         return json.dumps({"type": "frame", "camera": frame.camera, "t_ns": int(frame.timestamp_ns),

@@ -261,3 +261,16 @@ def test_view_goes_out_with_its_own_keypoints_and_pose(server):
         server.publish_view(f3, kp)
         fr3 = recv_type(ws, "frame", timeout=5)
         assert fr3["t_ns"] == f3.timestamp_ns and fr3["kp"][0][2] == 1.0
+
+
+def test_skeleton_behind_the_camera_is_not_drawn(server):
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
+        recv_type(ws, "hello")
+        f, kp = frame_and_kp()
+        p = pose()
+        J = p.joints_m * [1, 1, -1]  # mirrored behind the camera: projects, wrongly, into the image
+        server.publish_pose(BodyPose(f.timestamp_ns, p.pose_aa, p.betas, J[0], 1.0, J, p.keypoints_m,
+                                     frame="camera:cam0"))
+        server.publish_view(f, kp)
+        fr = recv_type(ws, "frame")
+        assert fr["skeleton"] is None and fr["kp"][0] == [100.0, 100.0, 1.0]
