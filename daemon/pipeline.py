@@ -987,8 +987,11 @@ class Pipeline:
         ok = np.isfinite(xyz).all(axis=1) & np.isfinite(c3)
         c3 = np.where(ok, c3, 0.0)
         xyz = np.where(ok[:, None], xyz, 0.0)
+        # the fit's 2D term sees only the views the triangulation kept for each keypoint:
+        # an outvoted view (a left/right swap, another person) must not pull the body
+        used = np.asarray(used, dtype=bool) if used is not None else np.ones(conf.shape, bool)
         return Keypoints3D(timestamp_ns=ts, xyz_m=xyz, conf=c3, frame="world", cameras=tuple(names),
-                           uv_px=uv, uv_conf=conf, seq=seq)
+                           uv_px=uv, uv_conf=np.where(used, conf, 0.0), seq=seq)
 
     def _camera_model(self, name: str, view: _View):
         cm = self.calibration.get(name)
