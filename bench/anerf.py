@@ -6,8 +6,8 @@
 
 Synthetic: the open body rendered by the synthetic camera source (per-part
 vertex colours) from one and from several cameras; the realtime estimate is
-the truth plus noise like the realtime path's (per-joint rotation jitter and
-root translation error); refined poses are scored by PA-MPJPE (24 SMPL joints,
+the truth plus noise like the realtime path's (per-joint rotation jitter plus
+a slowly varying per-joint bias, and root translation error); refined poses are scored by PA-MPJPE (24 SMPL joints,
 Procrustes with scale per frame) against the truth. Goal: >= 10 % lower.
 
 Demo: the Pose2Sim demo recorded through the realtime path (``mocapd demo
@@ -94,7 +94,14 @@ def synthetic_scene(n_frames: int, n_views: int, size: int, seed: int = 0, rot_n
     pose = np.stack([g["pose_aa"] for g in gts])
     trans = np.stack([g["trans_m"] for g in gts])
     rng = np.random.default_rng(seed + 1)
-    noise = rng.normal(0, rot_noise, pose.shape)
+    # realtime-like error: per-frame jitter plus a slowly varying bias per joint
+    # (a filtered estimate's error is correlated over time, so smoothing alone cannot remove it)
+    jitter = rng.normal(0, rot_noise * 0.6, pose.shape)
+    knots = rng.normal(0, rot_noise * 0.8, (3, 24, 3))
+    tk = np.linspace(0, 1, 3)
+    tf = np.linspace(0, 1, n_frames)
+    bias = np.stack([[[np.interp(tf, tk, knots[:, j, a]) for a in range(3)] for j in range(24)]], 0)[0]
+    noise = jitter + bias.transpose(2, 0, 1)
     noise[:, 0] = 0
     noisy = rotmat_to_rotvec_np(rotvec_to_rotmat_np(noise) @ rotvec_to_rotmat_np(pose))
     noisy_trans = trans + rng.normal(0, trans_noise, trans.shape)
