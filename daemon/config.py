@@ -307,6 +307,8 @@ class RefineConfig(Section):
     cylinder_margin_m: float = Field(0.25, ge=0, description="ray bounds: cylinder around the joints, widened by this")
     max_side: int | None = Field(None, gt=8, description="working image size, longer side in pixels (unset = preset's)")
     max_frames: int | None = Field(None, gt=0, description="refine at most this many poses of a recording")
+    ckpt_every: int | None = Field(None, gt=0, description="checkpoint every N steps (unset = preset's)")
+    render_every: int | None = Field(None, ge=0, description="save a reference | render | error PNG every N steps (0 = only the final one; unset = preset's)")
     body: str = Field("open", description="body model for bone lengths and the write-back")
     metrics_port: int | None = Field(None, ge=0, lt=65536, description="worker: serve refine metrics on this port (unset = none)")
 

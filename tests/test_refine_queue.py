@@ -102,7 +102,7 @@ def test_interrupted_job_is_resumed_with_identical_results(tmp_path, scene_file)
 
 @pytest.mark.slow
 def test_foreground_job_resumes_bit_for_bit_after_sigkill(tmp_path, scene_file):
-    over = dict(TINY, iters=24, ckpt_every=4, render_every=0)
+    over = dict(TINY, iters=60, ckpt_every=4, render_every=0)
     cfg_file = tmp_path / "refine.toml"
     cfg_file.write_text("[refine]\n" + "\n".join(f"{k} = {json.dumps(v)}" for k, v in over.items()
                                                  if k in RefineConfig.model_fields) + "\n")
@@ -123,6 +123,10 @@ def test_foreground_job_resumes_bit_for_bit_after_sigkill(tmp_path, scene_file):
     os.kill(p.pid, signal.SIGKILL)
     p.wait()
     assert ck.exists() and not (out / "result.json").exists()
+    import torch
+
+    killed_at = int(torch.load(ck, weights_only=True)["step"])
+    assert 0 < killed_at < over["iters"]  # really interrupted mid-run
     r = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     a, b = np.load(ref["files"]["amass"]), np.load(out / "toy.refined.npz")
