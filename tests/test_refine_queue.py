@@ -219,3 +219,37 @@ def test_refine_metrics_reflect_the_queue(tmp_path, scene_file):
     text = generate_latest(RefineMetrics(q).registry).decode()
     assert 'mocapd_refine_jobs{state="done"} 1.0' in text
     assert "mocapd_refine_last_psnr_box_db" in text
+
+
+def test_single_view_recording_in_camera_frame(tmp_path):
+    """Single-view poses live in the camera's frame ("camera:<name>"): the job puts that
+    camera at the origin, and the skeleton projects where the person is."""
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder
+    from mocapd.fitting.anerf.fk import rotmat_to_rotvec_np, rotvec_to_rotmat_np
+    from mocapd.fitting.anerf.job import scene_from_recording
+    from mocapd.fitting.anerf.toy import make_toy_scene
+    from mocapd.fitting.toy_body import make_toy_body
+    from mocapd.fitting.types import BodyPose
+
+    body = make_toy_body()
+    rest = body.rest_joints()
+    scene, pose, trans = make_toy_scene(n_frames=2, n_cameras=1, size_wh=(24, 24), rest=rest, rot_noise_rad=0,
+                                        trans_noise_m=0)
+    cam = scene.cameras[0]
+    path = tmp_path / "mono.mcap"
+    with McapRecorder(path) as rec:
+        rec.write_calibration({cam.name: cam}, timestamp_ns=0)
+        for f in range(2):
+            ts = int(scene.timestamps_ns[f])
+            rec.write_frame(Frame(cam.name, np.ascontiguousarray(scene.images[f, 0][..., ::-1]), ts, camera_model=cam))
+            aa = pose[f].copy()
+            aa[0] = rotmat_to_rotvec_np(cam.R @ rotvec_to_rotmat_np(aa[0]))  # root rotation into the camera frame
+            tr = cam.R @ (rest[0] + trans[f]) + cam.t - rest[0]
+            J = body.joints(aa.reshape(72), None, tr[None])[0]
+            rec.write_pose(BodyPose(ts, aa, np.zeros(10), tr, 1.0, J, body.keypoints(aa.reshape(72), None, tr[None])[0],
+                                    frame=f"camera:{cam.name}"))
+    sc = scene_from_recording(path, RefineConfig(), max_side=24, body=body)
+    assert np.allclose(sc.cameras[0].R, np.eye(3)) and np.allclose(sc.cameras[0].t, 0)
+    J = body.joints(sc.pose_aa.reshape(2, 72), None, sc.trans)
+    assert np.allclose(sc.cameras[0].project(J), cam.project(scene.gt_joints), atol=1e-3)
