@@ -25,6 +25,7 @@ import logging
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PRESETS = {
     "cpu": {
         "synthetic": {"frames": 6, "size": 64, "views": [1, 3], "iters": 500},
-        "demo": {"frames": 12, "max_side": 256, "iters": 800, "train": {"pose_start": 400}},
+        "demo": {"frames": 24, "max_side": 256, "iters": 1000, "train": {"pose_start": 500}},
         "train": {"n_rays": 256, "n_coarse": 24, "n_fine": 8, "pose_start": 250, "render_every": 250, "ckpt_every": 100},
     },
     "gpu": {
@@ -214,10 +215,16 @@ def run_demo(preset: str, out: Path, device: str, recording: Path | None = None)
 
     b_mean, b_med = reproj(scene.pose_aa, scene.trans)
     a_mean, a_med = reproj(r["pose_aa"], r["trans"])
+    ab = ANeRFTrainer(scene, replace(s, w_photo=0.0, pose_gate_psnr=-1e9, render_every=0), out / "demo_priors_only",
+                      device=device)
+    while ab.step < s.iters:
+        ab.train_step()
+    rp = ab.refined()
+    p_mean, _ = reproj(rp["pose_aa"], rp["trans"])
     row = {"case": f"Pose2Sim demo, held-out {held}", "frames": scene.n_frames, "size": scene.hw,
            "iters": s.iters, "time_s": dt, "psnr_box_db": rep["psnr_box_db"],
            "heldout_px_before": b_mean, "heldout_px_after": a_mean,
-           "heldout_median_px_before": b_med, "heldout_median_px_after": a_med,
+           "heldout_px_priors_only": p_mean, "heldout_median_px_before": b_med, "heldout_median_px_after": a_med,
            "pose_change_mm": rep["pose_change"]["mean_joint_mm"], "pose_active_from": rep["pose_active_from"]}
     print(json.dumps(row), flush=True)
     return row
@@ -257,7 +264,7 @@ def main(argv=None) -> int:
                   f"PSNR {r['psnr_box_db']:.1f} dB, {r['time_s']:.0f} s")
         else:
             print(f"  {r['case']:<34} held-out reprojection {r['heldout_px_before']:6.1f} -> "
-                  f"{r['heldout_px_after']:6.1f} px, PSNR {r['psnr_box_db']:.1f} dB, {r['time_s']:.0f} s")
+                  f"{r['heldout_px_after']:6.1f} px (priors alone {r['heldout_px_priors_only']:.1f}), PSNR {r['psnr_box_db']:.1f} dB, {r['time_s']:.0f} s")
     return 0
 
 
