@@ -62,22 +62,30 @@ def exp_and_right_jacobian(theta: np.ndarray, jac: bool = True):
     """Rotation vectors (n, 3) -> (R (n, 3, 3), Jr (n, 3, 3) | None), sharing K and K^2.
 
     ``R = I + sin(t)/t K + (1 - cos t)/t^2 K^2`` (same as ``rotations.rotvec_to_rotmat``,
-    fused here with the right Jacobian for the hot path); Taylor below 1e-4 rad.
+    fused here with the right Jacobian for the hot path), written with the half angle
+    ``h = sin(t/2)/t`` (``sin t / t = 2 h cos(t/2)``, ``(1 - cos t)/t^2 = 2 h^2``: no
+    cancellation); Taylor below 1e-4 rad.
     """
     t2 = np.einsum("ni,ni->n", theta, theta)
     t = np.sqrt(t2)
     small = t < 1e-4
     ts = np.where(small, 1.0, t)
-    sn, cs = np.sin(ts), np.cos(ts)
-    a = np.where(small, 1.0 - t2 / 6.0, sn / ts)
-    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - cs) / (ts * ts))
+    sh, ch = np.sin(0.5 * ts), np.cos(0.5 * ts)
+    h = np.where(small, 0.5 - t2 / 48.0, sh / ts)
+    ch = np.where(small, 1.0 - t2 / 8.0, ch)
     K = _skew(theta)
     K2 = K @ K
-    R = _EYE3 + a[:, None, None] * K + b[:, None, None] * K2
+    b = (2.0 * h * h)[:, None, None]
+    R = K * (2.0 * h * ch)[:, None, None]
+    R += b * K2
+    R += _EYE3
     if not jac:
         return R, None
-    c = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - sn) / (ts * ts * ts))
-    return R, _EYE3 - b[:, None, None] * K + c[:, None, None] * K2
+    c = np.where(small, 1.0 / 6.0 - t2 / 120.0, (ts - 2.0 * sh * ch) / (ts * ts * ts))
+    Jr = K2 * c[:, None, None]
+    Jr -= b * K
+    Jr += _EYE3
+    return R, Jr
 
 
 _SKEW_IDX = np.array([2, 1, 2, 0, 1, 0])  # components of v placed at flat 1, 2, 3, 5, 6, 7
@@ -182,6 +190,17 @@ class Kinematics:
         rows_ = 3 * self.combo_k[:, None, None] + ii[None, :, None]
         cols_ = 3 * self.combo_a[:, None, None] + ii[None, None, :]
         self._jflat = (rows_ * (N_JOINTS * 3) + cols_).ravel()
+        # rest quantities are linear in betas: [J; o; q] = base + lin @ b, one matmul per shape
+        nq = self.c.size
+        base = np.concatenate([self.J0.ravel(), self.J0.ravel(), self.p_t.ravel()])
+        base[N_JOINTS * 3 + 3 :  N_JOINTS * 6] -= self.J0[par[1:]].ravel()
+        base[N_JOINTS * 6 :] -= (self.c[:, None] * self.J0[self.j_idx]).ravel()
+        self._shape_base = base
+        self._shape_lin = np.concatenate(
+            [self.Jdirs.reshape(-1, self.n_betas), self.dO.reshape(-1, self.n_betas),
+             self.dq.reshape(nq * 3, self.n_betas)]
+        )  # fmt: skip
+        self.dO2 = self.dO.reshape(N_JOINTS, 3 * self.n_betas)
         self._rest_shape = self.shape(None)
 
     # ------------------------------------------------------------------ shape
@@ -191,11 +210,12 @@ class Kinematics:
         if betas is not None:
             bb = np.asarray(betas, dtype=np.float64).ravel()
             b[: bb.size] = bb[: self.n_betas]
-        J = self.J0 + self.Jdirs @ b
-        o = J.copy()
-        o[1:] -= J[self.parents[1:]]
-        q = self.p_t + self.p_d @ b - self.c[:, None] * J[self.j_idx]
-        return ShapeState(b, J, o, q)
+        v = self._shape_base + self._shape_lin @ b
+        n3 = N_JOINTS * 3
+        return ShapeState(
+            b, v[:n3].reshape(N_JOINTS, 3), v[n3 : 2 * n3].reshape(N_JOINTS, 3),
+            v[2 * n3 :].reshape(-1, 3),
+        )  # fmt: skip
 
     @property
     def rest_shape(self) -> ShapeState:
@@ -223,28 +243,32 @@ class Kinematics:
         theta = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
         R, Jr = exp_and_right_jacobian(theta, jac)
         G = self.chain(R)
-        Gpar = G[self.par_or_root].copy()
+        Gpar = G[self.par_or_root]
         Gpar[0] = _EYE3
-        g = self.anc @ np.einsum("jab,jb->ja", Gpar, s.o)
+        g = self.anc @ (Gpar @ s.o[:, :, None]).reshape(N_JOINTS, 3)
         q = s.q
         if self.p_pose is not None:
             pf = (R[1:] - _EYE3).reshape(-1)
             q = q + self.p_pose @ pf
         ji = self.j_idx
-        term = np.einsum("nab,nb->na", G[ji], q) + self.c[:, None] * g[ji]  # (N, 3)
+        Gi = G[ji]
+        term = (Gi @ q[:, :, None]).reshape(-1, 3)
+        term += self.c[:, None] * g[ji]  # (N, 3)
         kp = self.scatter @ term
         st = FKState(R, G, g, kp)
         if jac:
             ca = self.combo_a
-            lever = self.combo_sum @ term - self.combo_c[:, None] * g[ca]  # (KA, 3)
+            lever = self.combo_sum @ term
+            lever -= self.combo_c[:, None] * g[ca]  # (KA, 3)
             Mw = G @ Jr  # (24, 3, 3): dtheta -> world rotation vector
-            Jc = -_skew(lever) @ Mw[ca]  # (KA, 3, 3)
+            Jc = _skew(-lever) @ Mw[ca]  # (KA, 3, 3)
             Jt = np.zeros(N_KP * 3 * N_JOINTS * 3)
             Jt[self._jflat] = Jc.ravel()
             st.J_theta = Jt.reshape(N_KP, 3, N_JOINTS * 3)
         if jac_beta:
-            X = Gpar @ self.dO  # (24, 3, B)
-            dg = np.einsum("ja,acb->jcb", self.anc, X)
-            dterm = G[ji] @ self.dq + self.c[:, None, None] * dg[ji]  # (N, 3, B)
-            st.J_beta = np.einsum("kn,ncb->kcb", self.scatter, dterm)
+            nb = self.n_betas
+            dg = (self.anc @ (Gpar @ self.dO).reshape(N_JOINTS, 3 * nb)).reshape(N_JOINTS, 3, nb)
+            dterm = Gi @ self.dq
+            dterm += self.c[:, None, None] * dg[ji]  # (N, 3, B)
+            st.J_beta = (self.scatter @ dterm.reshape(-1, 3 * nb)).reshape(N_KP, 3, nb)
         return st

@@ -216,6 +216,14 @@ class PosePrior:
         amin = np.deg2rad(1.0)
         self._A1p, self._A1n = np.maximum(self.hi[:, 1], amin), np.maximum(-self.lo[:, 1], amin)
         self._A2p, self._A2n = np.maximum(self.hi[:, 2], amin), np.maximum(-self.lo[:, 2], amin)
+        self.last_active = np.zeros(self.joints.size, dtype=bool)
+        self.last_r2 = np.zeros(self.joints.size)
+        # limit_terms' stacked tables: twist range, swing semi-axes (2, n) by sign
+        self._lo_t, self._hi_t = self.lo[:, 0].copy(), self.hi[:, 0].copy()
+        self._Ap = np.stack([self._A1p, self._A2p])
+        self._An = np.stack([self._A1n, self._A2n])
+        self._pm = np.array([[-1.0], [1.0]])
+        self._mp = np.array([[1.0], [-1.0]])
         self._H_rest = np.broadcast_to(self.w_rest * np.eye(3), (nj0, 3, 3)).copy()
         nj = self.joints.size
         # Jacobian layout: rows 5 per joint (twist, swing, rest x/y/z), cols theta (72)
@@ -226,74 +234,93 @@ class PosePrior:
         """Gauss-Newton terms of L_pose at theta (24, 3) (the hot path of the refinement):
         ``(cost, g (24, 3) = J^T r, H (n, 3, 3) = J^T J per limited joint)``.
 
-        The swing-twist Jacobian is only evaluated for joints beyond a limit; inside
+        The swing-twist Jacobian is only evaluated when a joint is beyond a limit; inside
         the limits only the pull to rest acts (constant H)."""
-        th = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)[self.joints]
+        cost, g, Hl = self.limit_terms(theta)
+        return cost, g, self._H_rest if Hl is None else self._H_rest + Hl
+
+    def limit_terms(self, theta, jac: bool = True):
+        """Like :meth:`normal_terms`, with the limits' part of H alone: ``(cost, g (24, 3),
+        H_limit (n, 3, 3) | None)`` (None: no joint beyond a limit); the pull to rest adds
+        the constant ``w_rest I`` per limited joint. ``jac=False``: ``(cost, None, None)``.
+        Either way ``last_active`` (n,) and ``last_r2`` (n,) (squared limit residuals) are
+        left for the caller. Written for few numpy calls: the two swing components (and
+        the two angles) are handled as one stacked array."""
+        th = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)[1:]
         n = th.shape[0]
         phi2 = np.einsum("ni,ni->n", th, th)
         phi = np.sqrt(phi2)
-        k = np.where(
-            phi < 1e-4, 0.5 - phi2 / 48.0, np.sin(0.5 * phi) / np.where(phi < 1e-4, 1.0, phi)
-        )
-        w = np.cos(0.5 * phi)
-        k = np.where(w < 0, -k, k)
-        w = np.abs(w)
-        vp = (th * k[:, None]).ravel()[self._fperm].reshape(n, 3)
-        p, a1, a2 = vp[:, 0], vp[:, 1], vp[:, 2]
-        tau = 2.0 * np.arctan2(p, w)
-        m = np.sqrt(a1 * a1 + a2 * a2)
-        nn = np.sqrt(p * p + w * w)
-        ms = m < 1e-6
-        f = np.where(ms, 2.0 / (nn * nn), 2.0 * np.arctan2(m, nn) / np.where(ms, 1.0, m * nn))
-        s1 = f * (w * a1 - p * a2)
-        s2 = f * (w * a2 + p * a1)
-        r_tw = np.maximum(tau - self.hi[:, 0], 0.0) + np.minimum(tau - self.lo[:, 0], 0.0)
-        z1 = s1 / np.where(s1 >= 0, self._A1p, self._A1n)
-        z2 = s2 / np.where(s2 >= 0, self._A2p, self._A2n)
-        r_sw = np.maximum(np.sqrt(z1 * z1 + z2 * z2) - 1.0, 0.0)
-        cost = self.w_limit * float(r_tw @ r_tw + r_sw @ r_sw) + self.w_rest * float(phi2.sum())
-        g = np.zeros((N_JOINTS, 3))
-        g[self.joints] = self.w_rest * th
-        act_t = r_tw != 0.0
-        act_s = r_sw > 0.0
-        if not (act_t.any() or act_s.any()):
-            return cost, g, self._H_rest
-        # Jacobians (all joints at once, masked; see swing_twist_params for the derivation):
-        # d tau and d s_i as combinations of dp, da1, da2, dw (rows of dq/dtheta)
-        n2 = nn * nn
-        mm = np.where(ms, 1.0, m)
-        sig = 2.0 * np.arctan2(m, nn)
-        q2 = m * m + n2  # = 1 for a unit quaternion
-        g_m = np.where(ms, -4.0 / (3.0 * n2 * n2), (2.0 / q2 - sig / (mm * nn)) / (mm * mm))
-        f_n = np.where(ms, -4.0 / (n2 * nn), (-2.0 * m / q2 - sig / nn) / (mm * nn))
-        u1 = w * a1 - p * a2
-        u2 = w * a2 + p * a1
-        fp, fw = f_n * p / nn, f_n * w / nn
-        es = np.where(act_s, np.sqrt(z1 * z1 + z2 * z2), 1.0)
-        c1 = np.where(act_s, z1 / (np.where(s1 >= 0, self._A1p, self._A1n) * es), 0.0)
-        c2 = np.where(act_s, z2 / (np.where(s2 >= 0, self._A2p, self._A2n) * es), 0.0)
-        cp = c1 * (fp * u1 - f * a2) + c2 * (fp * u2 + f * a1)
-        ca1 = c1 * (g_m * a1 * u1 + f * w) + c2 * (g_m * a1 * u2 + f * p)
-        ca2 = c1 * (g_m * a2 * u1 - f * p) + c2 * (g_m * a2 * u2 + f * w)
-        cw = c1 * (fw * u1 + f * a1) + c2 * (fw * u2 + f * a2)
-        # dq/dtheta rows: d v_r = k e_r + kp_over theta_r theta (permuted), dw = -k/2 theta
         small = phi < 1e-4
         ps = np.where(small, 1.0, phi)
+        sh, ch = np.sin(0.5 * ps), np.cos(0.5 * ps)
+        k = np.where(small, 0.5 - phi2 / 48.0, sh / ps)
+        w = np.where(small, 1.0 - phi2 / 8.0, ch)
+        flip = bool((w < 0).any())  # beyond pi: the other quaternion sign (w >= 0)
+        sg = np.where(w < 0, -1.0, 1.0) if flip else 1.0
+        if flip:
+            k = k * sg
+            w = w * sg
+        thp_ = th.ravel()[self._fperm].reshape(n, 3)  # (twist, swing1, swing2) order
+        vT = (thp_ * k[:, None]).T  # (3, n): p, a1, a2
+        p, a = vT[0], vT[1:]
+        m2 = np.einsum("in,in->n", a, a)
+        n2 = p * p + w * w
+        mn = np.sqrt(np.stack([m2, n2]))
+        m, nn = mn[0], mn[1]
+        ang = 2.0 * np.arctan2(np.stack([p, m]), np.stack([w, nn]))
+        tau, sig = ang[0], ang[1]
+        ms = m < 1e-6
+        mm = np.where(ms, 1.0, m)
+        f = np.where(ms, 2.0 / n2, sig / (mm * nn))
+        arot = a[::-1] * self._pm  # (-a2, a1)
+        u = w * a + p * arot  # (2, n): u1, u2
+        sw = f * u  # (2, n) swing components
+        r_tw = np.maximum(tau - self._hi_t, 0.0) + np.minimum(tau - self._lo_t, 0.0)
+        A = np.where(sw >= 0, self._Ap, self._An)
+        z = sw / A
+        e = np.sqrt(np.einsum("in,in->n", z, z))
+        r_sw = np.maximum(e - 1.0, 0.0)
+        r2 = r_tw * r_tw + r_sw * r_sw
+        cost = self.w_limit * float(r2.sum()) + self.w_rest * float(phi2.sum())
+        act_s = r_sw > 0.0
+        act = act_s | (r_tw != 0.0)
+        self.last_active = act  # (n,) joints beyond a limit at this theta
+        self.last_r2 = r2  # (n,) their squared limit residuals
+        if not jac:
+            return cost, None, None
+        g = np.zeros((N_JOINTS, 3))
+        g[1:] = self.w_rest * th
+        if not act.any():
+            return cost, g, None
+        # Jacobians (all joints at once, masked; see swing_twist_params for the derivation):
+        # d tau and d s_i as combinations of dp, da1, da2, dw (rows of dq/dtheta)
+        q2 = m2 + n2  # = 1 for a unit quaternion
+        g_m = np.where(ms, -4.0 / (3.0 * n2 * n2), (2.0 / q2 - sig / (mm * nn)) / (mm * mm))
+        f_n = np.where(ms, -4.0 / (n2 * nn), (-2.0 * m / q2 - sig / nn) / (mm * nn))
+        es = np.where(act_s, e, 1.0)
+        c = np.where(act_s, z / (A * es), 0.0)  # (2, n): d e / d s
+        cu = np.einsum("in,in->n", c, u)
+        fnn = f_n * cu / nn
+        cs = np.empty((n, 2, 3))
+        cs[:, 1, 0] = fnn * p + f * (c[1] * a[0] - c[0] * a[1])  # cp
+        cs[:, 1, 1:] = (g_m * cu * a + f * (w * c + p * (c[::-1] * self._mp))).T  # ca1, ca2
+        cw = fnn * w + f * np.einsum("in,in->n", c, a)
+        jt_c = np.where(r_tw != 0.0, 2.0 / n2, 0.0)
+        cs[:, 0, 0] = jt_c * w
+        cs[:, 0, 1:] = 0.0
+        # dq/dtheta rows: d v_r = k e_r + kp_over theta_r theta (permuted), dw = -k/2 theta
         kp_over = np.where(small, -1.0 / 24.0 + phi2 / 960.0,
-                           (0.5 * ps * np.cos(0.5 * ps) - np.sin(0.5 * ps)) / (ps * ps * ps))  # fmt: skip
-        kp_over = np.where(np.cos(0.5 * phi) < 0, -kp_over, kp_over)
-        thp = th.ravel()[self._fperm].reshape(n, 3) * kp_over[:, None]
-        E = self._E  # (n, 3, 3): one-hot rows of the permuted axes
-        dp = k[:, None] * E[:, 0] + thp[:, :1] * th
-        da1 = k[:, None] * E[:, 1] + thp[:, 1:2] * th
-        da2 = k[:, None] * E[:, 2] + thp[:, 2:3] * th
-        dw = -0.5 * k[:, None] * th
-        jt = np.where(act_t[:, None], (2 * w / n2)[:, None] * dp - (2 * p / n2)[:, None] * dw, 0.0)
-        js = cp[:, None] * dp + ca1[:, None] * da1 + ca2[:, None] * da2 + cw[:, None] * dw
+                           (0.5 * ps * ch - sh) / (ps * ps * ps)) * sg  # fmt: skip
+        lin = (cs * k[:, None, None]) @ self._E  # (n, 2, 3): k sum_r c_r E_r
+        sc = cs @ (thp_ * kp_over[:, None])[:, :, None]  # (n, 2, 1): sum_r c_r thp_r
+        sc[:, 0, 0] += (0.5 * jt_c) * p * k  # twist: - (2 p / n2) dw = (p/n2) k th
+        sc[:, 1, 0] -= (0.5 * k) * cw
+        jj = lin + sc * th[:, None, :]  # (n, 2, 3): jt, js
         wl = self.w_limit
-        H = self._H_rest + wl * (jt[:, :, None] * jt[:, None, :] + js[:, :, None] * js[:, None, :])
-        g[self.joints] += wl * (r_tw[:, None] * jt + r_sw[:, None] * js)
-        return cost, g, H
+        Hl = wl * (np.swapaxes(jj, 1, 2) @ jj)
+        rr = np.stack([r_tw, r_sw], 1)[:, None, :]  # (n, 1, 2)
+        g[1:] += wl * (rr @ jj).reshape(n, 3)
+        return cost, g, Hl
 
     def residual_blocks(self, theta_sel, jac: bool = False, rows=None):
         """Residuals per limited joint: theta_sel (23, 3) (joints 1..23, or the subset

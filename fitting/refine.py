@@ -40,6 +40,14 @@ def _dposv(A, b):
 
 
 _NT = N_JOINTS * 3
+
+
+def _block_diag(B):
+    """(m, 3, 3) blocks -> (3m, 3m) block-diagonal matrix."""
+    m = B.shape[0]
+    out = np.zeros((m, 3, m, 3))
+    out[np.arange(m), :, np.arange(m), :] = B
+    return out.reshape(3 * m, 3 * m)
 _EYE3 = np.eye(3)
 
 
@@ -109,6 +117,16 @@ class Refiner:
         pj = self.prior.joints
         self._prior_rows = (3 * pj[:, None, None] + np.arange(3)[None, :, None]).repeat(3, 2)
         self._prior_cols = self._prior_rows.transpose(0, 2, 1)
+        self._prior_flat = (self._prior_rows * self.n_params + self._prior_cols).ravel()
+        # constant diagonal of H: the prior's pull to rest, the shape prior, (temporal term)
+        dg = np.zeros(self.n_params)
+        if self.w_pose > 0:
+            dg[(3 * pj[:, None] + np.arange(3)).ravel()] = self.w_pose * self.prior.w_rest
+        if self.fit_shape and self.w_shape > 0:
+            dg[self._sl_beta] += self.w_shape
+        self._diag = dg
+        self._diag_t = dg.copy()
+        self._diag_t[:_NT] += self.w_temporal
         self._shape_cache: tuple[bytes, object] | None = None
         self._ib = np.arange(_NT, _NT + nb)
         self._it = np.arange(_NT)
@@ -167,77 +185,81 @@ class Refiner:
         st = self.kin.forward(th, sh, jac=jac, jac_beta=jac and self.fit_shape)
         self._last_fk = st
         P = s * st.kp + t  # (26, 3) posed keypoints
-        rs, Js = [], []
         sel, wq3, allk = self._prep(fd)
+        views = fd.views if self.w_2d > 0 else ()
+        has3 = self.w_3d > 0 and sel.size > 0
+        rs, Js = [], []
         if jac:
-            # weighted dP/dx of the selected keypoints for L3D, and unweighted D for L2D
+            # dP/dx of the selected keypoints; pre-weighted for L3D when it is the only term
             Jt = st.J_theta if allk else st.J_theta[sel]
             kps = st.kp if allk else st.kp[sel]
             n = kps.shape[0]
+            pre = has3 and not views
             D = np.empty((n, 3, self.n_params))
-            D[:, :, :_NT] = s * Jt
+            sw = (s * wq3)[:, None, None] if pre else s
+            np.multiply(Jt, sw, out=D[:, :, :_NT])
             if self.fit_shape:
-                D[:, :, self._sl_beta] = s * (st.J_beta if allk else st.J_beta[sel])
-            D[:, :, self._i_s] = kps
-            D[:, :, self._sl_t] = _EYE3
-        if self.w_3d > 0 and sel.size:
+                np.multiply(st.J_beta if allk else st.J_beta[sel], sw, out=D[:, :, self._sl_beta])
+            if pre:
+                D[:, :, self._i_s] = kps * wq3[:, None]
+                D[:, :, self._sl_t] = _EYE3 * wq3[:, None, None]
+            else:
+                D[:, :, self._i_s] = kps
+                D[:, :, self._sl_t] = _EYE3
+        if has3:
             Pd = P - fd.x if allk else P[sel] - fd.x[sel]
-            rs.append((Pd * wq3[:, None]).ravel())
+            Pd *= wq3[:, None]
+            rs.append(Pd.ravel())
             if jac:
-                Js.append((D * wq3[:, None, None]).reshape(-1, self.n_params))
-        if self.w_2d > 0:
-            for v in fd.views:
-                vs = np.nonzero(v.conf[sel] > 0)[0]
-                if not vs.size:
-                    continue
-                Xc = P[sel[vs]] @ v.R.T + v.t
-                h = Xc @ v.K.T
-                front = h[:, 2] > 1e-6
-                hz = np.where(front, h[:, 2], 1.0)
-                u = h[:, :2] / hz[:, None]
-                wq = np.sqrt(self.w_2d * v.conf[sel[vs]]) * front
-                rs.append(((u - v.uv[sel[vs]]) * wq[:, None]).ravel())
-                if jac:
-                    # du/dXc = (K[:2] - u K[2]) / h_z ; du/dP = du/dXc R
-                    dudX = (v.K[None, :2, :] - u[:, :, None] * v.K[None, 2:3, :]) / hz[
-                        :, None, None
-                    ]
-                    dudP = dudX @ v.R
-                    Js.append(
-                        (np.einsum("nij,njp->nip", dudP, D[vs]) * wq[:, None, None]).reshape(
-                            -1, self.n_params
-                        )
-                    )
-        r_d = np.concatenate(rs) if rs else np.zeros(0)
+                Js.append((D if pre else D * wq3[:, None, None]).reshape(-1, self.n_params))
+        for v in views:
+            vs = np.nonzero(v.conf[sel] > 0)[0]
+            if not vs.size:
+                continue
+            Xc = P[sel[vs]] @ v.R.T + v.t
+            h = Xc @ v.K.T
+            front = h[:, 2] > 1e-6
+            hz = np.where(front, h[:, 2], 1.0)
+            u = h[:, :2] / hz[:, None]
+            wq = np.sqrt(self.w_2d * v.conf[sel[vs]]) * front
+            rs.append(((u - v.uv[sel[vs]]) * wq[:, None]).ravel())
+            if jac:
+                # du/dXc = (K[:2] - u K[2]) / h_z ; du/dP = du/dXc R
+                dudX = (v.K[None, :2, :] - u[:, :, None] * v.K[None, 2:3, :]) * (wq / hz)[
+                    :, None, None
+                ]
+                Js.append((dudX @ v.R @ D[vs]).reshape(-1, self.n_params))
+        r_d = rs[0] if len(rs) == 1 else (np.concatenate(rs) if rs else np.zeros(0))
         cost = float(r_d @ r_d)
         # priors (block-diagonal / diagonal: added to H directly)
         if self.w_pose > 0:
-            pc, pg, pH = self.prior.normal_terms(th)
+            pc, pg, pHl = self.prior.limit_terms(th, jac=jac)
             cost += self.w_pose * pc
         if self.fit_shape and self.w_shape > 0:
             cost += self.w_shape * float(betas @ betas)
-        if fd.theta_prev is not None and self.w_temporal > 0:
+        temporal = fd.theta_prev is not None and self.w_temporal > 0
+        if temporal:
             dth = x[:_NT] - np.asarray(fd.theta_prev, np.float64).ravel()
             cost += self.w_temporal * float(dth @ dth)
         if not jac:
             return cost, None, None
-        Jd = np.concatenate(Js) if Js else np.zeros((0, self.n_params))
+        Jd = Js[0] if len(Js) == 1 else (
+            np.concatenate(Js) if Js else np.zeros((0, self.n_params))
+        )  # fmt: skip
         g = Jd.T @ r_d
         if self.w_pose > 0:
             g[:_NT] += self.w_pose * pg.ravel()
         if self.fit_shape and self.w_shape > 0:
             g[self._sl_beta] += self.w_shape * betas
-        if fd.theta_prev is not None and self.w_temporal > 0:
+        if temporal:
             g[:_NT] += self.w_temporal * dth
         if not hess:
             return cost, None, g
         H = Jd.T @ Jd
-        if self.w_pose > 0:
-            H[self._prior_rows, self._prior_cols] += self.w_pose * pH
-        if self.fit_shape and self.w_shape > 0:
-            H[self._ib, self._ib] += self.w_shape
-        if fd.theta_prev is not None and self.w_temporal > 0:
-            H[self._it, self._it] += self.w_temporal
+        # constant diagonal: pull to rest, shape prior, temporal term
+        H.flat[:: self.n_params + 1] += self._diag_t if temporal else self._diag
+        if self.w_pose > 0 and pHl is not None:
+            H.flat[self._prior_flat] += (self.w_pose * pHl).ravel()
         return cost, H, g
 
     def _prep(self, fd: FrameData):
@@ -268,31 +290,19 @@ class Refiner:
         x = self.pack(init)
         bf = init.betas
         cost, H, g = self.evaluate(x, fd, bf)
+        active = self.prior.last_active.copy() if self.w_pose > 0 else None
         fk = self._last_fk
         c0, acc = cost, 0
-        fr = self.free
-        dI = np.arange(fr.size)
         for _ in range(iters):
-            A = H[np.ix_(fr, fr)] if self._any_frozen else H.copy()
-            A[dI, dI] += lam * A[dI, dI] + 1e-9
-            dx, info = _dposv(A, -g[fr] if self._any_frozen else -g)
-            if info != 0:
+            step = self._lm_step(H, g, lam, max_step)
+            if step is None:
                 lam *= 10.0
                 continue
-            if self._any_frozen:
-                step = np.zeros(self.n_params)
-                step[fr] = dx
-            else:
-                step = dx
-            # each joint's rotation step capped at max_step (not the whole step: joints
-            # with little curvature, e.g. unseen hands, would shrink everything else)
-            st3 = step[:_NT].reshape(N_JOINTS, 3)
-            m = np.sqrt(np.einsum("ji,ji->j", st3, st3))
-            if m.max() > max_step:
-                step = step.copy()
-                step[:_NT] = (
-                    st3 * np.minimum(1.0, max_step / np.maximum(m, 1e-12))[:, None]
-                ).ravel()
+            # the model's predicted decrease (undamped quadratic): below tol, converged
+            if tol > 0 and -(2.0 * (g @ step) + step @ (H @ step)) < tol * cost:
+                break
+            if active is not None:
+                step = self._limit_correction(x, step, H, g, lam, max_step, active)
             xn = x + step
             xn[self._i_s] = max(xn[self._i_s], 1e-3)
             cn, Hn, gn = self.evaluate(xn, fd, bf)
@@ -300,6 +310,8 @@ class Refiner:
                 done = cost - cn < tol * cost
                 x, cost, H, g = xn, cn, Hn, gn
                 fk = self._last_fk
+                if active is not None:
+                    active = self.prior.last_active.copy()
                 lam = max(lam / 3.0, 1e-7)
                 acc += 1
                 if done:  # converged: the last step gained less than tol
@@ -308,6 +320,57 @@ class Refiner:
                 lam = min(lam * 8.0, 1e8)
         self.last_fk = fk  # kinematics (model-space keypoints, joints) of the returned state
         return self.unpack(x, bf), RefineInfo(iters, c0, cost, acc)
+
+    def _lm_step(self, H, g, lam, max_step):
+        """Damped Gauss-Newton step (None: not positive definite); each joint's rotation
+        step capped at ``max_step`` (not the whole step: joints with little curvature,
+        e.g. unseen hands, would shrink everything else)."""
+        fr = self.free
+        A = H[np.ix_(fr, fr)] if self._any_frozen else H.copy()
+        A.flat[:: fr.size + 1] *= 1.0 + lam
+        A.flat[:: fr.size + 1] += 1e-9
+        dx, info = _dposv(A, -g[fr] if self._any_frozen else -g)
+        if info != 0:
+            return None
+        if self._any_frozen:
+            step = np.zeros(self.n_params)
+            step[fr] = dx
+        else:
+            step = dx
+        st3 = step[:_NT].reshape(N_JOINTS, 3)
+        m = np.sqrt(np.einsum("ji,ji->j", st3, st3))
+        if m.max() > max_step:
+            step[:_NT] = (st3 * np.minimum(1.0, max_step / np.maximum(m, 1e-12))[:, None]).ravel()
+        return step
+
+    def _limit_correction(self, x, step, H, g, lam, max_step, active):
+        """A step that takes joints beyond a joint limit the start was inside of would
+        overshoot (the limit had no curvature at the start): linearise those joints' limit
+        residuals at the step's end and solve once more (instead of a rejected step)."""
+        th_n = (x[:_NT] + step[:_NT]).reshape(N_JOINTS, 3)
+        pr = self.prior
+        pr.limit_terms(th_n, jac=False)
+        new = pr.last_active & ~active
+        if not new.any():
+            return step
+        # the quadratic model plus the true penalty of the new limits: still a gain -> keep
+        pred = 2.0 * (g @ step) + step @ (H @ step)
+        pen = self.w_pose * pr.w_limit * float(pr.last_r2[new].sum())
+        if pred + pen < 0.5 * pred:
+            return step
+        _, gl, Hl = pr.limit_terms(th_n)
+        pj = self.prior.joints[new]
+        cols = (3 * pj[:, None] + np.arange(3)).ravel()
+        Hb = self.w_pose * Hl[new]  # (m, 3, 3)
+        # limit part of the gradient at the end point (the pull to rest is in g already)
+        gb = self.w_pose * (gl[pj] - self.prior.w_rest * th_n[pj])
+        d = step[cols].reshape(-1, 3)
+        Hc = H.copy()
+        Hc[cols[:, None], cols[None, :]] += _block_diag(Hb)
+        gc = g.copy()
+        gc[cols] += (gb - np.einsum("mij,mj->mi", Hb, d)).ravel()
+        st2 = self._lm_step(Hc, gc, lam, max_step)
+        return step if st2 is None else st2
 
     def solve_adam(self, init: FitState, fd: FrameData, iters: int = 100, lr: float = 0.02,
                    betas1: float = 0.9, betas2: float = 0.999):  # fmt: skip
