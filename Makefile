@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(TORCH)
-	$(BIN)/python -m pip install -q -e '.[dev,refine]'
+	$(BIN)/python -m pip install -q -e '.[dev,refine,ray]'
 	touch $(STAMP)
 
 test: $(STAMP)
