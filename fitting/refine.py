@@ -131,6 +131,9 @@ class Refiner:
         self._ib = np.arange(_NT, _NT + nb)
         self._it = np.arange(_NT)
         self._last_fk = None
+        self._last_eval = None
+        self._prior_pt = None  # (theta bytes, limit_terms result, active, r2): last step end
+        self._fk_cache = None  # (key, FKState, prior terms, ...) of the last accepted LM state
         self.last_fk = None  # FKState of the state the last solve returned
         # joints no keypoint moves (their Jacobian columns are zero): kept where they start,
         # and left out of the normal equations (smaller solve)
@@ -181,8 +184,22 @@ class Refiner:
             np.zeros(self.nb) if betas_fixed is None else betas_fixed
         )  # fmt: skip
         s, t = x[self._i_s], x[self._sl_t]
-        sh = self._shape(betas)
-        st = self.kin.forward(th, sh, jac=jac, jac_beta=jac and self.fit_shape)
+        key = None
+        cached = None
+        if jac:
+            # the kinematics and prior at a point do not depend on the frame's data: a warm
+            # start from the previous frame's accepted solution reuses them
+            key = x.tobytes() if self.fit_shape or betas_fixed is None else (
+                x.tobytes() + np.asarray(betas_fixed, np.float64).tobytes()
+            )  # fmt: skip
+            c = self._fk_cache
+            if c is not None and c[0] == key:
+                cached = c
+        if cached is not None:
+            st = cached[1]
+        else:
+            st = self.kin.forward(th, self._shape(betas), jac=jac,
+                                  jac_beta=jac and self.fit_shape)  # fmt: skip
         self._last_fk = st
         P = s * st.kp + t  # (26, 3) posed keypoints
         sel, wq3, allk = self._prep(fd)
@@ -233,8 +250,21 @@ class Refiner:
         cost = float(r_d @ r_d)
         # priors (block-diagonal / diagonal: added to H directly)
         if self.w_pose > 0:
-            pc, pg, pHl = self.prior.limit_terms(th, jac=jac)
+            if cached is not None:
+                pc, pg, pHl = cached[2]
+                self.prior.last_active, self.prior.last_r2 = cached[3], cached[4]
+            else:
+                pk = self._prior_pt
+                if jac and pk is not None and pk[0] == th.tobytes():  # from _limit_correction
+                    pc, pg, pHl = pk[1]
+                    self.prior.last_active, self.prior.last_r2 = pk[2], pk[3]
+                else:
+                    pc, pg, pHl = self.prior.limit_terms(th, jac=jac)
             cost += self.w_pose * pc
+        if jac:
+            pr = self.prior
+            self._last_eval = (key, st, (pc, pg, pHl) if self.w_pose > 0 else None,
+                               pr.last_active, pr.last_r2)  # fmt: skip
         if self.fit_shape and self.w_shape > 0:
             cost += self.w_shape * float(betas @ betas)
         temporal = fd.theta_prev is not None and self.w_temporal > 0
@@ -290,6 +320,7 @@ class Refiner:
         x = self.pack(init)
         bf = init.betas
         cost, H, g = self.evaluate(x, fd, bf)
+        self._fk_cache = self._last_eval
         active = self.prior.last_active.copy() if self.w_pose > 0 else None
         fk = self._last_fk
         c0, acc = cost, 0
@@ -310,6 +341,7 @@ class Refiner:
                 done = cost - cn < tol * cost
                 x, cost, H, g = xn, cn, Hn, gn
                 fk = self._last_fk
+                self._fk_cache = self._last_eval
                 if active is not None:
                     active = self.prior.last_active.copy()
                 lam = max(lam / 3.0, 1e-7)
@@ -349,7 +381,8 @@ class Refiner:
         residuals at the step's end and solve once more (instead of a rejected step)."""
         th_n = (x[:_NT] + step[:_NT]).reshape(N_JOINTS, 3)
         pr = self.prior
-        pr.limit_terms(th_n, jac=False)
+        res = pr.limit_terms(th_n)
+        self._prior_pt = (th_n.tobytes(), res, pr.last_active, pr.last_r2)
         new = pr.last_active & ~active
         if not new.any():
             return step
@@ -358,7 +391,7 @@ class Refiner:
         pen = self.w_pose * pr.w_limit * float(pr.last_r2[new].sum())
         if pred + pen < 0.5 * pred:
             return step
-        _, gl, Hl = pr.limit_terms(th_n)
+        _, gl, Hl = res
         pj = self.prior.joints[new]
         cols = (3 * pj[:, None] + np.arange(3)).ravel()
         Hb = self.w_pose * Hl[new]  # (m, 3, 3)
