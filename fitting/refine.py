@@ -148,6 +148,7 @@ class Refiner:
         self.free = np.nonzero(free)[0]
         self._any_frozen = not bool(free.all())
         self._free_mask = free
+        _dposv(np.eye(2), np.ones(2))  # LAPACK's first call initialises it (~0.1 s): not on a frame
 
     # ------------------------------------------------------------- packing
     def pack(self, s: FitState) -> np.ndarray:
