@@ -193,7 +193,7 @@ class Kinematics:
         # rest quantities are linear in betas: [J; o; q] = base + lin @ b, one matmul per shape
         nq = self.c.size
         base = np.concatenate([self.J0.ravel(), self.J0.ravel(), self.p_t.ravel()])
-        base[N_JOINTS * 3 + 3 :  N_JOINTS * 6] -= self.J0[par[1:]].ravel()
+        base[N_JOINTS * 3 + 3 : N_JOINTS * 6] -= self.J0[par[1:]].ravel()
         base[N_JOINTS * 6 :] -= (self.c[:, None] * self.J0[self.j_idx]).ravel()
         self._shape_base = base
         self._shape_lin = np.concatenate(

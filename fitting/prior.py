@@ -223,6 +223,7 @@ class PosePrior:
         self._Ap = np.stack([self._A1p, self._A2p])
         self._An = np.stack([self._A1n, self._A2n])
         self._pm = np.array([[-1.0], [1.0]])
+        self._perm_rows = perm  # (n, 3) model axes of (twist, swing1, swing2) per joint
         self._mp = np.array([[1.0], [-1.0]])
         self._H_rest = np.broadcast_to(self.w_rest * np.eye(3), (nj0, 3, 3)).copy()
         nj = self.joints.size
@@ -292,34 +293,55 @@ class PosePrior:
         g[1:] = self.w_rest * th
         if not act.any():
             return cost, g, None
-        # Jacobians (all joints at once, masked; see swing_twist_params for the derivation):
-        # d tau and d s_i as combinations of dp, da1, da2, dw (rows of dq/dtheta)
-        q2 = m2 + n2  # = 1 for a unit quaternion
-        g_m = np.where(ms, -4.0 / (3.0 * n2 * n2), (2.0 / q2 - sig / (mm * nn)) / (mm * mm))
-        f_n = np.where(ms, -4.0 / (n2 * nn), (-2.0 * m / q2 - sig / nn) / (mm * nn))
-        es = np.where(act_s, e, 1.0)
-        c = np.where(act_s, z / (A * es), 0.0)  # (2, n): d e / d s
-        cu = np.einsum("in,in->n", c, u)
-        fnn = f_n * cu / nn
-        cs = np.empty((n, 2, 3))
-        cs[:, 1, 0] = fnn * p + f * (c[1] * a[0] - c[0] * a[1])  # cp
-        cs[:, 1, 1:] = (g_m * cu * a + f * (w * c + p * (c[::-1] * self._mp))).T  # ca1, ca2
-        cw = fnn * w + f * np.einsum("in,in->n", c, a)
-        jt_c = np.where(r_tw != 0.0, 2.0 / n2, 0.0)
-        cs[:, 0, 0] = jt_c * w
-        cs[:, 0, 1:] = 0.0
-        # dq/dtheta rows: d v_r = k e_r + kp_over theta_r theta (permuted), dw = -k/2 theta
-        kp_over = np.where(small, -1.0 / 24.0 + phi2 / 960.0,
-                           (0.5 * ps * ch - sh) / (ps * ps * ps)) * sg  # fmt: skip
-        lin = (cs * k[:, None, None]) @ self._E  # (n, 2, 3): k sum_r c_r E_r
-        sc = cs @ (thp_ * kp_over[:, None])[:, :, None]  # (n, 2, 1): sum_r c_r thp_r
-        sc[:, 0, 0] += (0.5 * jt_c) * p * k  # twist: - (2 p / n2) dw = (p/n2) k th
-        sc[:, 1, 0] -= (0.5 * k) * cw
-        jj = lin + sc * th[:, None, :]  # (n, 2, 3): jt, js
+        # Jacobians of the few joints beyond a limit (typically 1-4 of 23): plain float math
+        # per joint is cheaper than ~45 numpy calls on all joints. See swing_twist_params for
+        # the derivation: d tau and d s_i as combinations of dp, da1, da2, dw (the rows of
+        # dq/dtheta: d v_r = k e_r + kp_over theta_r theta (permuted), dw = -k/2 theta).
+        idx = np.nonzero(act)[0]
+        sgv = sg if flip else np.ones(n)
+        V = np.stack([th[:, 0], th[:, 1], th[:, 2], thp_[:, 0], thp_[:, 1], thp_[:, 2], k, w, p,
+                      a[0], a[1], m2, n2, m, nn, sig, f, u[0], u[1], A[0], A[1], z[0], z[1], e,
+                      r_tw, r_sw, phi2, ps, sh, ch, sgv])[:, idx].T.tolist()  # fmt: skip
+        perms = self._perm_rows[idx].tolist()
         wl = self.w_limit
-        Hl = wl * (np.swapaxes(jj, 1, 2) @ jj)
-        rr = np.stack([r_tw, r_sw], 1)[:, None, :]  # (n, 1, 2)
-        g[1:] += wl * (rr @ jj).reshape(n, 3)
+        Hs, gs = [], []
+        for (t0, t1, t2, h0, h1, h2, k_, w_, p_, a1, a2, m2_, n2_, m_, nn_, sig_, f_, u1, u2,
+             A1_, A2_, z1, z2, e_, rt, rs, phi2_, ps_, sh_, ch_, sg_), pr in zip(V, perms, strict=True):  # fmt: skip
+            q2 = m2_ + n2_
+            if m_ < 1e-6:
+                g_m = -4.0 / (3.0 * n2_ * n2_)
+                f_n = -4.0 / (n2_ * nn_)
+            else:
+                g_m = (2.0 / q2 - sig_ / (m_ * nn_)) / (m_ * m_)
+                f_n = (-2.0 * m_ / q2 - sig_ / nn_) / (m_ * nn_)
+            if rs > 0.0:
+                c1, c2 = z1 / (A1_ * e_), z2 / (A2_ * e_)
+            else:
+                c1 = c2 = 0.0
+            cu = c1 * u1 + c2 * u2
+            fnn = f_n * cu / nn_
+            cp = fnn * p_ + f_ * (c2 * a1 - c1 * a2)
+            ca1 = g_m * cu * a1 + f_ * (w_ * c1 + p_ * c2)
+            ca2 = g_m * cu * a2 + f_ * (w_ * c2 - p_ * c1)
+            cw = fnn * w_ + f_ * (c1 * a1 + c2 * a2)
+            jt_c = 2.0 / n2_ if rt != 0.0 else 0.0
+            if phi2_ < 1e-8:
+                kpo = (-1.0 / 24.0 + phi2_ / 960.0) * sg_
+            else:
+                kpo = (0.5 * ps_ * ch_ - sh_) / (ps_ * ps_ * ps_) * sg_
+            sc0 = jt_c * (w_ * h0 * kpo + 0.5 * p_ * k_)
+            sc1 = (cp * h0 + ca1 * h1 + ca2 * h2) * kpo - 0.5 * k_ * cw
+            j0 = [sc0 * t0, sc0 * t1, sc0 * t2]
+            j1 = [sc1 * t0, sc1 * t1, sc1 * t2]
+            j0[pr[0]] += k_ * jt_c * w_
+            j1[pr[0]] += k_ * cp
+            j1[pr[1]] += k_ * ca1
+            j1[pr[2]] += k_ * ca2
+            Hs.append([[wl * (j0[r] * j0[c] + j1[r] * j1[c]) for c in range(3)] for r in range(3)])
+            gs.append([wl * (rt * j0[c] + rs * j1[c]) for c in range(3)])
+        Hl = np.zeros((n, 3, 3))
+        Hl[idx] = Hs
+        g[1 + idx] += gs
         return cost, g, Hl
 
     def residual_blocks(self, theta_sel, jac: bool = False, rows=None):

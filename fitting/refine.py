@@ -48,6 +48,8 @@ def _block_diag(B):
     out = np.zeros((m, 3, m, 3))
     out[np.arange(m), :, np.arange(m), :] = B
     return out.reshape(3 * m, 3 * m)
+
+
 _EYE3 = np.eye(3)
 
 
