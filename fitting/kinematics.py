@@ -155,6 +155,11 @@ class Kinematics:
         self._ppos = self._inv[np.where(par < 0, 0, par)][self._perm]  # parent's slot
         bounds = np.searchsorted(depth[self._perm], np.arange(depth.max() + 2))
         self._slices = [(int(bounds[d]), int(bounds[d + 1])) for d in range(1, depth.max() + 1)]
+        ptr = np.append(np.where(par < 0, N_JOINTS, par), N_JOINTS)  # 24: identity slot
+        self._jump = []
+        while (1 << len(self._jump)) < depth.max() + 1:
+            self._jump.append(ptr[:N_JOINTS].copy())
+            ptr = ptr[ptr]
         anc = np.zeros((N_JOINTS, N_JOINTS))
         for j in range(N_JOINTS):
             a = j
@@ -228,13 +233,16 @@ class Kinematics:
 
     # ---------------------------------------------------------------- forward
     def chain(self, R: np.ndarray) -> np.ndarray:
-        """Local rotations (24, 3, 3) -> global rotations (24, 3, 3)."""
-        Rp = R[self._perm]
-        Gp = Rp.copy()  # slot 0 (root): G = R
-        pp = self._ppos
-        for a, b in self._slices:
-            np.matmul(Gp[pp[a:b]], Rp[a:b], out=Gp[a:b])
-        return Gp[self._inv]
+        """Local rotations (24, 3, 3) -> global rotations (24, 3, 3).
+
+        Pointer jumping: after round r every joint holds the product of its own and its
+        2^r - 1 nearest ancestors' rotations (slot 24 = identity above the root), so the
+        depth-8 SMPL tree takes 4 batched matmuls instead of one per level."""
+        X = np.concatenate([R, _EYE3[None]])
+        Xj = X[:N_JOINTS]
+        for A in self._jump:
+            np.matmul(X[A], Xj, out=Xj)
+        return Xj
 
     def forward(self, theta: np.ndarray, shape: ShapeState | None = None, jac: bool = False,
                 jac_beta: bool = False) -> FKState:  # fmt: skip
