@@ -23,7 +23,37 @@ class Closed(Exception):
     """The mailbox was closed (``put`` after ``close``)."""
 
 
-class Mailbox(Generic[T]):
+class _Closable:
+    """Name, lossless flag, one condition and the closed state shared by both mailboxes."""
+
+    def __init__(self, name: str, lossless: bool):
+        self.name = name
+        self.lossless = lossless
+        self._cond = threading.Condition(threading.Lock())
+        self._closed = False
+
+    def close(self) -> None:
+        """Wake every waiter; later ``put`` raises Closed, ``get`` drains then returns empty."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    @property
+    def closed(self) -> bool:
+        with self._cond:
+            return self._closed
+
+    @property
+    def drained(self) -> bool:
+        """Closed and empty: the consumer can stop."""
+        with self._cond:
+            return self._closed and self._empty()
+
+    def _empty(self) -> bool:  # called with the lock held
+        raise NotImplementedError
+
+
+class Mailbox(_Closable, Generic[T]):
     """One slot, latest value wins (or backpressure when ``lossless``).
 
     ``put(v)`` never blocks unless ``lossless``; ``get(timeout)`` returns the
@@ -31,12 +61,9 @@ class Mailbox(Generic[T]):
     """
 
     def __init__(self, name: str = "", lossless: bool = False):
-        self.name = name
-        self.lossless = lossless
-        self._cond = threading.Condition(threading.Lock())
+        super().__init__(name, lossless)
         self._value: T | None = None
         self._full = False
-        self._closed = False
         self.puts = 0
         self.gets = 0
         self.drops = 0
@@ -79,29 +106,15 @@ class Mailbox(Generic[T]):
             self._cond.notify_all()
             return v
 
-    def close(self) -> None:
-        """Wake every waiter; later ``put`` raises Closed, ``get`` drains then returns None."""
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
-
-    @property
-    def closed(self) -> bool:
-        with self._cond:
-            return self._closed
-
-    @property
-    def drained(self) -> bool:
-        """Closed and empty: the consumer can stop."""
-        with self._cond:
-            return self._closed and not self._full
+    def _empty(self) -> bool:
+        return not self._full
 
     def stats(self) -> dict:
         with self._cond:
             return {"puts": self.puts, "gets": self.gets, "drops": self.drops}
 
 
-class KeyedMailbox(Generic[T]):
+class KeyedMailbox(_Closable, Generic[T]):
     """One latest-value slot per key behind one condition.
 
     ``get_all(timeout)`` returns every filled slot (in key insertion order)
@@ -109,11 +122,8 @@ class KeyedMailbox(Generic[T]):
     """
 
     def __init__(self, name: str = "", lossless: bool = False):
-        self.name = name
-        self.lossless = lossless
-        self._cond = threading.Condition(threading.Lock())
+        super().__init__(name, lossless)
         self._slots: dict[str, T] = {}
-        self._closed = False
         self.drops: dict[str, int] = {}
         self.puts = 0
 
@@ -144,20 +154,8 @@ class KeyedMailbox(Generic[T]):
                 self._cond.notify_all()
             return out
 
-    def close(self) -> None:
-        with self._cond:
-            self._closed = True
-            self._cond.notify_all()
-
-    @property
-    def closed(self) -> bool:
-        with self._cond:
-            return self._closed
-
-    @property
-    def drained(self) -> bool:
-        with self._cond:
-            return self._closed and not self._slots
+    def _empty(self) -> bool:
+        return not self._slots
 
     def total_drops(self) -> int:
         with self._cond:

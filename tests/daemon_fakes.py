@@ -19,6 +19,7 @@ from mocapd.daemon.errors import DeviceIOError, DeviceNotAvailable
 from mocapd.daemon.pipeline import Components
 from mocapd.drivers.frame import Frame
 from mocapd.fitting.types import BodyPose, Keypoints2p5D, Keypoints3D
+from tests.camera_fakes import wait_until  # noqa: F401 - re-exported for the daemon tests
 
 W, H = 64, 48
 BASE_UV = np.stack([np.linspace(10, 50, 26), np.linspace(5, 40, 26)], axis=1)
@@ -314,10 +315,3 @@ def config(n_cams=1, calibrated=False, tmp=None, **sections):
     return validate_dict(d, src)
 
 
-def wait_until(pred, timeout=5.0, step=0.01):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step)
-    return pred()
