@@ -10,7 +10,16 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
+
+# numpy's BLAS works on the per-frame fit's tiny matrices: extra BLAS threads only add
+# hand-over cost, and while perception keeps the other cores busy a 130x86 J^T J took
+# 5 ms instead of 20 us (measured on the demo). The daemon parallelises across its stage
+# threads instead; ONNX Runtime and torch keep their own thread settings. Set before
+# anything imports numpy; an explicit setting in the environment wins.
+for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 # verb -> (module, one-line help)
 VERBS: dict[str, tuple[str, str]] = {

@@ -38,3 +38,14 @@ def test_console_script_installed():
     from pathlib import Path
     exe = Path(sys.executable).parent / "mocapd"
     assert exe.exists() or shutil.which("mocapd")
+
+
+def test_cli_pins_blas_to_one_thread_unless_told_otherwise():
+    import os
+    code = "import mocapd.daemon.cli, os; print(os.environ['OPENBLAS_NUM_THREADS'])"
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert r.stdout.strip() == "1", r.stderr
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env={**env, "OPENBLAS_NUM_THREADS": "4"})
+    assert r.stdout.strip() == "4"
