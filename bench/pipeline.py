@@ -20,7 +20,9 @@ import os
 import sys
 import time
 
-import numpy as np
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # as `mocapd run` does (mocapd.daemon.cli)
+
+import numpy as np  # noqa: E402
 
 CONFIG = None  # --config: model / fitting / filter settings
 
