@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mocapd.fitting._jit import njit
 from mocapd.fitting.types import N_JOINTS, N_KP
 
 __all__ = ["Kinematics", "ShapeState", "FKState", "right_jacobian", "exp_and_right_jacobian"]
@@ -99,6 +100,128 @@ def _skew(v: np.ndarray) -> np.ndarray:
     S = np.zeros((n, 9))
     S[:, _SKEW_POS] = v[:, _SKEW_IDX] * _SKEW_SGN
     return S.reshape(n, 3, 3)
+
+
+@njit
+def _fk_kernel(theta, o, q, parents, order, j_idx, kp_idx, c, p_pose, dO, dq, n_kp, jac, jac_beta):
+    """The whole forward pass (module docstring, steps 1-4) in compiled loops.
+
+    theta (24, 3); o (24, 3); q (N, 3); parents (24,) (-1 = root); order: joints parents
+    first; j_idx, kp_idx, c (N,) the pairs; p_pose (N*3, 207) or (0, 0); dO (24, 3, B);
+    dq (N, 3, B). -> R, G (24, 3, 3), g (24, 3), kp (n_kp, 3), J_theta (n_kp, 3, 72),
+    J_beta (n_kp, 3, B) (empty when not asked)."""
+    nj = theta.shape[0]
+    R = np.empty((nj, 3, 3))
+    Mw = np.empty((nj, 3, 3))  # Jr, then G Jr
+    for j in range(nj):
+        x, y, z = theta[j, 0], theta[j, 1], theta[j, 2]
+        t2 = x * x + y * y + z * z
+        if t2 < 1e-8:  # t < 1e-4: Taylor
+            h = 0.5 - t2 / 48.0
+            ch = 1.0 - t2 / 8.0
+            cc = 1.0 / 6.0 - t2 / 120.0
+        else:
+            t = np.sqrt(t2)
+            sh = np.sin(0.5 * t)
+            ch = np.cos(0.5 * t)
+            h = sh / t
+            cc = (t - 2.0 * sh * ch) / (t2 * t)
+        a = 2.0 * h * ch
+        b = 2.0 * h * h
+        # K = [theta]x, K^2 = theta theta^T - t2 I
+        K = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
+        v = (x, y, z)
+        for r in range(3):
+            for s in range(3):
+                k2 = v[r] * v[s] - (t2 if r == s else 0.0)
+                e = 1.0 if r == s else 0.0
+                R[j, r, s] = e + a * K[r][s] + b * k2
+                Mw[j, r, s] = e - b * K[r][s] + cc * k2
+    G = np.empty((nj, 3, 3))
+    g = np.empty((nj, 3))
+    for jj in range(nj):
+        j = order[jj]
+        p = parents[j]
+        if p < 0:
+            G[j] = R[j]
+            g[j] = o[j]
+        else:
+            for r in range(3):
+                for s in range(3):
+                    G[j, r, s] = (
+                        G[p, r, 0] * R[j, 0, s] + G[p, r, 1] * R[j, 1, s] + G[p, r, 2] * R[j, 2, s]
+                    )
+                g[j, r] = (
+                    g[p, r] + G[p, r, 0] * o[j, 0] + G[p, r, 1] * o[j, 1] + G[p, r, 2] * o[j, 2]
+                )
+    npair = j_idx.shape[0]
+    if p_pose.shape[0] > 0:
+        pf = np.empty((nj - 1) * 9)
+        for j in range(1, nj):
+            for r in range(3):
+                for s in range(3):
+                    pf[(j - 1) * 9 + 3 * r + s] = R[j, r, s] - (1.0 if r == s else 0.0)
+        qq = q + (p_pose @ pf).reshape(npair, 3)
+    else:
+        qq = q
+    term = np.empty((npair, 3))
+    kp = np.zeros((n_kp, 3))
+    for n in range(npair):
+        i = j_idx[n]
+        for r in range(3):
+            term[n, r] = (G[i, r, 0] * qq[n, 0] + G[i, r, 1] * qq[n, 1] + G[i, r, 2] * qq[n, 2]
+                          + c[n] * g[i, r])  # fmt: skip
+            kp[kp_idx[n], r] += term[n, r]
+    if jac:
+        Jt = np.zeros((n_kp, 3, nj * 3))
+        for j in range(nj):  # dtheta -> world rotation vector: G Jr
+            Jr = Mw[j].copy()
+            for r in range(3):
+                for s in range(3):
+                    Mw[j, r, s] = (
+                        G[j, r, 0] * Jr[0, s] + G[j, r, 1] * Jr[1, s] + G[j, r, 2] * Jr[2, s]
+                    )
+        for n in range(npair):
+            k = kp_idx[n]
+            a_ = j_idx[n]
+            while a_ >= 0:
+                # d term_n / d theta_a = -[term_n - c_n g_a]x G_a Jr_a (column-wise m x L)
+                L0 = term[n, 0] - c[n] * g[a_, 0]
+                L1 = term[n, 1] - c[n] * g[a_, 1]
+                L2 = term[n, 2] - c[n] * g[a_, 2]
+                for cc_ in range(3):
+                    m0, m1, m2 = Mw[a_, 0, cc_], Mw[a_, 1, cc_], Mw[a_, 2, cc_]
+                    col = 3 * a_ + cc_
+                    Jt[k, 0, col] += m1 * L2 - m2 * L1
+                    Jt[k, 1, col] += m2 * L0 - m0 * L2
+                    Jt[k, 2, col] += m0 * L1 - m1 * L0
+                a_ = parents[a_]
+    else:
+        Jt = np.zeros((0, 3, nj * 3))
+    nb = dO.shape[2]
+    if jac_beta:
+        dg = np.empty((nj, 3, nb))
+        for jj in range(nj):
+            j = order[jj]
+            p = parents[j]
+            if p < 0:
+                dg[j] = dO[j]
+            else:
+                for r in range(3):
+                    for b_ in range(nb):
+                        dg[j, r, b_] = dg[p, r, b_] + (G[p, r, 0] * dO[j, 0, b_] + G[p, r, 1] * dO[j, 1, b_]
+                                                       + G[p, r, 2] * dO[j, 2, b_])  # fmt: skip
+        Jb = np.zeros((n_kp, 3, nb))
+        for n in range(npair):
+            i = j_idx[n]
+            k = kp_idx[n]
+            for r in range(3):
+                for b_ in range(nb):
+                    Jb[k, r, b_] += (G[i, r, 0] * dq[n, 0, b_] + G[i, r, 1] * dq[n, 1, b_]
+                                     + G[i, r, 2] * dq[n, 2, b_] + c[n] * dg[i, r, b_])  # fmt: skip
+    else:
+        Jb = np.zeros((0, 3, nb))
+    return R, G, g, kp, Jt, Jb
 
 
 @dataclass
@@ -206,6 +329,10 @@ class Kinematics:
              self.dq.reshape(nq * 3, self.n_betas)]
         )  # fmt: skip
         self.dO2 = self.dO.reshape(N_JOINTS, 3 * self.n_betas)
+        self._p_pose2 = (np.zeros((0, 0)) if self.p_pose is None
+                         else np.ascontiguousarray(self.p_pose.reshape(-1, self.p_pose.shape[-1])))  # fmt: skip
+        self.dq = np.ascontiguousarray(self.dq)
+        self.dO = np.ascontiguousarray(self.dO)
         self._rest_shape = self.shape(None)
 
     # ------------------------------------------------------------------ shape
@@ -246,7 +373,25 @@ class Kinematics:
 
     def forward(self, theta: np.ndarray, shape: ShapeState | None = None, jac: bool = False,
                 jac_beta: bool = False) -> FKState:  # fmt: skip
-        """Keypoints (and Jacobians) for local axis-angle ``theta`` (24, 3)."""
+        """Keypoints (and Jacobians) for local axis-angle ``theta`` (24, 3) (one compiled
+        kernel, :func:`_fk_kernel`)."""
+        s = shape or self._rest_shape
+        theta = np.ascontiguousarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
+        R, G, g, kp, Jt, Jb = _fk_kernel(
+            theta, s.o, s.q, self.parents, self._perm, self.j_idx, self.kp_idx, self.c,
+            self._p_pose2, self.dO, self.dq, N_KP, bool(jac), bool(jac_beta),
+        )  # fmt: skip
+        st = FKState(R, G, g, kp)
+        if jac:
+            st.J_theta = Jt
+        if jac_beta:
+            st.J_beta = Jb
+        return st
+
+    def forward_numpy(self, theta: np.ndarray, shape: ShapeState | None = None,
+                      jac: bool = False, jac_beta: bool = False) -> FKState:  # fmt: skip
+        """The same as :meth:`forward` in batched numpy (the reference the tests compare
+        the compiled kernel with)."""
         s = shape or self._rest_shape
         theta = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
         R, Jr = exp_and_right_jacobian(theta, jac)

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mocapd.fitting._jit import njit
 from mocapd.fitting.types import N_JOINTS, SMPL_JOINTS
 
 __all__ = ["LIMITS_DEG", "TWIST_AXIS", "PosePrior", "swing_twist_params", "sample_limited_poses"]
@@ -192,6 +193,119 @@ def swing_twist_params(theta: np.ndarray, axis: np.ndarray, jac: bool = False):
     return P, dP_dq @ dq
 
 
+@njit
+def _limit_kernel(theta, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, jac):
+    """:meth:`PosePrior.limit_terms` in compiled scalar loops over joints 1..23.
+
+    theta (24, 3); perm (n, 3) model axes of (twist, swing1, swing2); lo_t, hi_t (n,)
+    twist range; Ap, An (2, n) swing semi-axes for positive / negative components.
+    -> (cost, g (24, 3), H_limit (n, 3, 3), active (n,) bool, r2 (n,))."""
+    n = perm.shape[0]
+    g = np.zeros((theta.shape[0], 3))
+    Hl = np.zeros((n, 3, 3))
+    act = np.zeros(n, dtype=np.bool_)
+    r2v = np.zeros(n)
+    cost_l = 0.0
+    cost_r = 0.0
+    j0 = np.empty(3)
+    j1 = np.empty(3)
+    for i in range(n):
+        t0, t1, t2 = theta[i + 1, 0], theta[i + 1, 1], theta[i + 1, 2]
+        phi2 = t0 * t0 + t1 * t1 + t2 * t2
+        phi = np.sqrt(phi2)
+        small = phi < 1e-4
+        ps = 1.0 if small else phi
+        sh = np.sin(0.5 * ps)
+        ch = np.cos(0.5 * ps)
+        if small:
+            k = 0.5 - phi2 / 48.0
+            w = 1.0 - phi2 / 8.0
+        else:
+            k = sh / ps
+            w = ch
+        sg = 1.0
+        if w < 0:  # beyond pi: the other quaternion sign (w >= 0)
+            sg = -1.0
+            k = -k
+            w = -w
+        h0, h1, h2 = theta[i + 1, perm[i, 0]], theta[i + 1, perm[i, 1]], theta[i + 1, perm[i, 2]]
+        p = h0 * k
+        a1 = h1 * k
+        a2 = h2 * k
+        m2 = a1 * a1 + a2 * a2
+        n2 = p * p + w * w
+        m = np.sqrt(m2)
+        nn = np.sqrt(n2)
+        tau = 2.0 * np.arctan2(p, w)
+        sig = 2.0 * np.arctan2(m, nn)
+        ms = m < 1e-6
+        f = 2.0 / n2 if ms else sig / (m * nn)
+        u1 = w * a1 - p * a2
+        u2 = w * a2 + p * a1
+        s1 = f * u1
+        s2 = f * u2
+        rt = max(tau - hi_t[i], 0.0) + min(tau - lo_t[i], 0.0)
+        A1 = Ap[0, i] if s1 >= 0 else An[0, i]
+        A2 = Ap[1, i] if s2 >= 0 else An[1, i]
+        z1 = s1 / A1
+        z2 = s2 / A2
+        e = np.sqrt(z1 * z1 + z2 * z2)
+        rs = max(e - 1.0, 0.0)
+        r2 = rt * rt + rs * rs
+        r2v[i] = r2
+        cost_l += r2
+        cost_r += phi2
+        active = rs > 0.0 or rt != 0.0
+        act[i] = active
+        if not jac:
+            continue
+        g[i + 1, 0] = w_rest * t0
+        g[i + 1, 1] = w_rest * t1
+        g[i + 1, 2] = w_rest * t2
+        if not active:
+            continue
+        # see swing_twist_params for the derivation: d tau and d s_i as combinations of
+        # dp, da1, da2, dw (rows of dq/dtheta: d v_r = k e_r + kp_over theta_r theta
+        # (permuted), dw = -k/2 theta)
+        q2 = m2 + n2
+        if ms:
+            g_m = -4.0 / (3.0 * n2 * n2)
+            f_n = -4.0 / (n2 * nn)
+        else:
+            g_m = (2.0 / q2 - sig / (m * nn)) / (m * m)
+            f_n = (-2.0 * m / q2 - sig / nn) / (m * nn)
+        if rs > 0.0:
+            c1 = z1 / (A1 * e)
+            c2 = z2 / (A2 * e)
+        else:
+            c1 = 0.0
+            c2 = 0.0
+        cu = c1 * u1 + c2 * u2
+        fnn = f_n * cu / nn
+        cp = fnn * p + f * (c2 * a1 - c1 * a2)
+        ca1 = g_m * cu * a1 + f * (w * c1 + p * c2)
+        ca2 = g_m * cu * a2 + f * (w * c2 - p * c1)
+        cw = fnn * w + f * (c1 * a1 + c2 * a2)
+        jt_c = 2.0 / n2 if rt != 0.0 else 0.0
+        if small:
+            kpo = (-1.0 / 24.0 + phi2 / 960.0) * sg
+        else:
+            kpo = (0.5 * ps * ch - sh) / (ps * ps * ps) * sg
+        sc0 = jt_c * (w * h0 * kpo + 0.5 * p * k)
+        sc1 = (cp * h0 + ca1 * h1 + ca2 * h2) * kpo - 0.5 * k * cw
+        j0[0], j0[1], j0[2] = sc0 * t0, sc0 * t1, sc0 * t2
+        j1[0], j1[1], j1[2] = sc1 * t0, sc1 * t1, sc1 * t2
+        j0[perm[i, 0]] += k * jt_c * w
+        j1[perm[i, 0]] += k * cp
+        j1[perm[i, 1]] += k * ca1
+        j1[perm[i, 2]] += k * ca2
+        for r in range(3):
+            for c in range(3):
+                Hl[i, r, c] = w_limit * (j0[r] * j0[c] + j1[r] * j1[c])
+            g[i + 1, r] += w_limit * (rt * j0[r] + rs * j1[r])
+    return w_limit * cost_l + w_rest * cost_r, g, Hl, act, r2v
+
+
 class PosePrior:
     """Joint-limit + pull-to-rest prior as least-squares residuals.
 
@@ -242,6 +356,25 @@ class PosePrior:
 
     def limit_terms(self, theta, jac: bool = True):
         """Like :meth:`normal_terms`, with the limits' part of H alone: ``(cost, g (24, 3),
+        H_limit (n, 3, 3) | None)`` (None: no joint beyond a limit); the pull to rest adds
+        the constant ``w_rest I`` per limited joint. ``jac=False``: ``(cost, None, None)``.
+        Either way ``last_active`` (n,) and ``last_r2`` (n,) (squared limit residuals) are
+        left for the caller. One compiled kernel (:func:`_limit_kernel`)."""
+        th = np.ascontiguousarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
+        cost, g, Hl, act, r2 = _limit_kernel(th, self._perm_rows, self._lo_t, self._hi_t,
+                                             self._Ap, self._An, self.w_limit, self.w_rest,
+                                             bool(jac))  # fmt: skip
+        self.last_active = act
+        self.last_r2 = r2
+        if not jac:
+            return cost, None, None
+        if not act.any():
+            return cost, g, None
+        return cost, g, Hl
+
+    def limit_terms_numpy(self, theta, jac: bool = True):
+        """:meth:`limit_terms` in numpy (the reference the tests compare the kernel with).
+        Like :meth:`normal_terms`, with the limits' part of H alone: ``(cost, g (24, 3),
         H_limit (n, 3, 3) | None)`` (None: no joint beyond a limit); the pull to rest adds
         the constant ``w_rest I`` per limited joint. ``jac=False``: ``(cost, None, None)``.
         Either way ``last_active`` (n,) and ``last_r2`` (n,) (squared limit residuals) are

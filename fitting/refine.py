@@ -24,9 +24,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mocapd.fitting._jit import njit
 from mocapd.fitting.kinematics import Kinematics
 from mocapd.fitting.prior import PosePrior
-from mocapd.fitting.types import N_JOINTS
+from mocapd.fitting.types import N_JOINTS, N_KP
 
 __all__ = ["FitState", "View", "FrameData", "Refiner", "RefineInfo"]
 
@@ -51,6 +52,42 @@ def _block_diag(B):
 
 
 _EYE3 = np.eye(3)
+
+
+@njit
+def _normal_3d(Jt, Jb, kp, X, sel, wq, s, t, n_params, i_s, hess):
+    """L3D alone: residuals ``r = wq (s kp + t - X)`` of the selected keypoints and their
+    Jacobian D (rows pre-weighted) -> (cost = |r|^2, H = D^T D (or (0, 0)), g = D^T r).
+    Jt (26, 3, 72), Jb (26, 3, B) or (0, 3, B) (shape not fitted); columns: theta, betas,
+    scale (``i_s``), translation."""
+    n = sel.shape[0]
+    nt = Jt.shape[2]
+    nb = Jb.shape[2] if Jb.shape[0] > 0 else 0
+    D = np.zeros((3 * n, n_params))
+    r = np.empty(3 * n)
+    for q in range(n):
+        k = sel[q]
+        w = wq[q]
+        sw = s * w
+        for a in range(3):
+            row = 3 * q + a
+            for c in range(nt):
+                D[row, c] = sw * Jt[k, a, c]
+            for c in range(nb):
+                D[row, nt + c] = sw * Jb[k, a, c]
+            D[row, i_s] = kp[k, a] * w
+            D[row, i_s + 1 + a] = w
+            r[row] = (s * kp[k, a] + t[a] - X[k, a]) * w
+    cost = 0.0
+    for i in range(3 * n):
+        cost += r[i] * r[i]
+    Dt = D.T
+    g = Dt @ r
+    if hess:
+        H = Dt @ D
+    else:
+        H = np.zeros((0, 0))
+    return cost, H, g
 
 
 @dataclass
@@ -130,6 +167,7 @@ class Refiner:
         self._diag_t = dg.copy()
         self._diag_t[:_NT] += self.w_temporal
         self._shape_cache: tuple[bytes, object] | None = None
+        self._no_beta = np.zeros((0, 3, self.nb))
         self._ib = np.arange(_NT, _NT + nb)
         self._it = np.arange(_NT)
         self._last_fk = None
@@ -151,6 +189,17 @@ class Refiner:
         self._any_frozen = not bool(free.all())
         self._free_mask = free
         _dposv(np.eye(2), np.ones(2))  # LAPACK's first call initialises it (~0.1 s): not on a frame
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run every compiled kernel once (numba compiles, or loads from its disk cache,
+        on a first call: not on a live frame); leaves no state behind."""
+        fd = FrameData(np.zeros((N_KP, 3)), np.ones(N_KP))
+        x = self.pack(FitState(np.full((N_JOINTS, 3), 0.1), np.zeros(self.nb), 1.0, np.zeros(3)))
+        for kw in ({}, {"hess": False}, {"jac": False}):
+            self.evaluate(x, fd, **kw)
+        self.prior.limit_terms(np.full((N_JOINTS, 3), 0.1), jac=False)
+        self._last_fk = self._last_eval = None
 
     # ------------------------------------------------------------- packing
     def pack(self, s: FitState) -> np.ndarray:
@@ -209,7 +258,14 @@ class Refiner:
         views = fd.views if self.w_2d > 0 else ()
         has3 = self.w_3d > 0 and sel.size > 0
         rs, Js = [], []
-        if jac:
+        fast = jac and has3 and not views  # L3D alone: one compiled kernel
+        if fast:
+            cost, H, g = _normal_3d(
+                st.J_theta, st.J_beta if self.fit_shape else self._no_beta, st.kp,
+                fd._prep_cache[4], sel,
+                wq3, float(s), t, self.n_params, self._i_s, hess,
+            )  # fmt: skip
+        elif jac:
             # dP/dx of the selected keypoints; pre-weighted for L3D when it is the only term
             Jt = st.J_theta if allk else st.J_theta[sel]
             kps = st.kp if allk else st.kp[sel]
@@ -226,7 +282,7 @@ class Refiner:
             else:
                 D[:, :, self._i_s] = kps
                 D[:, :, self._sl_t] = _EYE3
-        if has3:
+        if has3 and not fast:
             Pd = P - fd.x if allk else P[sel] - fd.x[sel]
             Pd *= wq3[:, None]
             rs.append(Pd.ravel())
@@ -249,8 +305,9 @@ class Refiner:
                     :, None, None
                 ]
                 Js.append((dudX @ v.R @ D[vs]).reshape(-1, self.n_params))
-        r_d = rs[0] if len(rs) == 1 else (np.concatenate(rs) if rs else np.zeros(0))
-        cost = float(r_d @ r_d)
+        if not fast:
+            r_d = rs[0] if len(rs) == 1 else (np.concatenate(rs) if rs else np.zeros(0))
+            cost = float(r_d @ r_d)
         # priors (block-diagonal / diagonal: added to H directly)
         if self.w_pose > 0:
             if cached is not None:
@@ -276,10 +333,11 @@ class Refiner:
             cost += self.w_temporal * float(dth @ dth)
         if not jac:
             return cost, None, None
-        Jd = Js[0] if len(Js) == 1 else (
-            np.concatenate(Js) if Js else np.zeros((0, self.n_params))
-        )  # fmt: skip
-        g = Jd.T @ r_d
+        if not fast:
+            Jd = Js[0] if len(Js) == 1 else (
+                np.concatenate(Js) if Js else np.zeros((0, self.n_params))
+            )  # fmt: skip
+            g = Jd.T @ r_d
         if self.w_pose > 0:
             g[:_NT] += self.w_pose * pg.ravel()
         if self.fit_shape and self.w_shape > 0:
@@ -288,7 +346,8 @@ class Refiner:
             g[:_NT] += self.w_temporal * dth
         if not hess:
             return cost, None, g
-        H = Jd.T @ Jd
+        if not fast:
+            H = Jd.T @ Jd
         # constant diagonal: pull to rest, shape prior, temporal term
         H.flat[:: self.n_params + 1] += self._diag_t if temporal else self._diag
         if self.w_pose > 0 and pHl is not None:
@@ -300,8 +359,10 @@ class Refiner:
         residual weights, whether all 26 are used."""
         pr = getattr(fd, "_prep_cache", None)
         if pr is None or pr[0] != self.w_3d:
-            sel = np.nonzero(fd.conf > 0)[0]
-            pr = (self.w_3d, sel, np.sqrt(self.w_3d * fd.conf[sel]), sel.size == fd.conf.size)
+            conf = np.asarray(fd.conf, dtype=np.float64)
+            sel = np.nonzero(conf > 0)[0]
+            pr = (self.w_3d, sel, np.sqrt(self.w_3d * conf[sel]), sel.size == conf.size,
+                  np.ascontiguousarray(fd.x, dtype=np.float64))  # fmt: skip
             fd._prep_cache = pr
         return pr[1], pr[2], pr[3]
 

@@ -1,0 +1,114 @@
+"""The numba kernels of the fitting hot path against their numpy references, and the
+kernels' disk cache on a read-only install."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mocapd.fitting.kinematics import Kinematics
+from mocapd.fitting.prior import PosePrior
+from mocapd.fitting.refine import FitState, FrameData, Refiner
+from mocapd.fitting.toy_body import make_toy_body
+
+
+@pytest.fixture(scope="module")
+def body():
+    return make_toy_body()
+
+
+def test_forward_kernel_matches_numpy(body):
+    kin = Kinematics(body)
+    rng = np.random.default_rng(3)
+    for scale in (1e-6, 0.3, 1.0, 2.5):
+        th = rng.normal(scale=scale, size=(24, 3))
+        th[4] = 0.0  # exactly zero: the Taylor branch
+        sh = kin.shape(rng.normal(size=kin.n_betas))
+        a = kin.forward(th, sh, jac=True, jac_beta=True)
+        b = kin.forward_numpy(th, sh, jac=True, jac_beta=True)
+        for f in ("R", "G", "g", "kp", "J_theta", "J_beta"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), atol=1e-12, err_msg=f)
+    a = kin.forward(th)
+    assert a.J_theta is None and a.J_beta is None
+
+
+def test_limit_kernel_matches_numpy():
+    pr = PosePrior()
+    rng = np.random.default_rng(4)
+    n_active = 0
+    for i in range(60):
+        th = rng.normal(scale=(0.2, 0.8, 1.6, 2.8)[i % 4], size=(24, 3))
+        if i % 5 == 0:
+            th[2:6] = 1e-7
+        c, g, H = pr.limit_terms(th)
+        act, r2 = pr.last_active.copy(), pr.last_r2.copy()
+        c0, g0, H0 = pr.limit_terms_numpy(th)
+        np.testing.assert_array_equal(act, pr.last_active)
+        np.testing.assert_allclose(r2, pr.last_r2, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(c, c0, rtol=1e-10)
+        np.testing.assert_allclose(g, g0, rtol=1e-8, atol=1e-9)
+        assert (H is None) == (H0 is None)
+        if H is not None:
+            np.testing.assert_allclose(H, H0, rtol=1e-8, atol=1e-8 * np.abs(H0).max())
+            n_active += 1
+        assert pr.limit_terms(th, jac=False)[1] is None
+    assert n_active > 10
+
+
+def test_normal_equations_kernel_matches_dense(body):
+    """The L3D-only kernel (H = D^T D, g = D^T r) against the same normal equations
+    built from the dense residual Jacobian (finite differences of the residuals)."""
+    ref = Refiner(body, w_pose=0.0, w_shape=0.0)
+    rng = np.random.default_rng(5)
+    st = FitState(rng.normal(scale=0.3, size=(24, 3)), rng.normal(size=ref.nb), 1.1,
+                  np.array([0.1, -0.2, 3.0]))  # fmt: skip
+    conf = rng.uniform(0.2, 1.0, 26)
+    conf[[3, 7]] = 0.0
+    x0 = ref.kin.forward(st.theta, ref.kin.shape(st.betas)).kp * 1.1 + st.trans
+    fd = FrameData(x0 + rng.normal(scale=0.02, size=(26, 3)), conf)
+    x = ref.pack(st)
+    cost, H, g = ref.evaluate(x, fd)
+    sel = np.nonzero(conf > 0)[0]
+
+    def resid(xx):
+        s_ = ref.unpack(xx)
+        kp = ref.kin.forward(s_.theta, ref.kin.shape(s_.betas)).kp * s_.scale + s_.trans
+        return ((kp[sel] - fd.x[sel]) * np.sqrt(500.0 * conf[sel])[:, None]).ravel()
+
+    r = resid(x)
+    J = np.empty((r.size, x.size))
+    for i in range(x.size):
+        e = np.zeros(x.size)
+        e[i] = 1e-6
+        J[:, i] = (resid(x + e) - resid(x - e)) / 2e-6
+    np.testing.assert_allclose(cost, r @ r, rtol=1e-10)
+    np.testing.assert_allclose(g, J.T @ r, rtol=1e-5, atol=1e-6 * np.abs(J.T @ r).max())
+    np.testing.assert_allclose(H, J.T @ J, rtol=1e-5, atol=1e-6 * np.abs(J.T @ J).max())
+
+
+def test_read_only_install_uses_the_mocapd_cache(tmp_path):
+    """A package directory numba cannot write to (simulated: os.access says so): the
+    kernels are compiled and cached under the mocapd cache dir, and nothing warns."""
+    code = (
+        "import os, warnings, pathlib, importlib.util\n"
+        "real = os.access\n"
+        "pkg = pathlib.Path(importlib.util.find_spec('mocapd.fitting').origin).parent.resolve()\n"
+        "os.access = lambda p, m, *a, **k: False if pathlib.Path(p).resolve() in "
+        "(pkg, pkg / '__pycache__') else real(p, m, *a, **k)\n"
+        "warnings.simplefilter('error')\n"
+        "import numba, numpy as np\n"
+        "from mocapd.fitting.prior import PosePrior\n"
+        "print(PosePrior().limit_terms(np.full((24, 3), 0.1))[0])\n"
+        "print(numba.config.CACHE_DIR)\n"
+    )
+    env = dict(os.environ, MOCAPD_CACHE=str(tmp_path / "cache"))
+    env.pop("NUMBA_CACHE_DIR", None)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == str(tmp_path / "cache" / "numba")
+    assert list((tmp_path / "cache" / "numba").rglob("*.nbi")), "no numba cache index written"
