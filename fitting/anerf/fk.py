@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from mocapd.fitting import rotations
+
 
 def rot6d_to_rotmat(x: torch.Tensor) -> torch.Tensor:
     """(..., 6) → (..., 3, 3). The 6D form is the first two columns of R,
@@ -27,22 +29,18 @@ def rotmat_to_rot6d(R: torch.Tensor) -> torch.Tensor:
 
 
 def rotvec_to_rotmat_np(aa: np.ndarray) -> np.ndarray:
-    """(..., 3) axis-angle → (..., 3, 3) float64 (SciPy; exact near zero)."""
-    from scipy.spatial.transform import Rotation
-
-    aa = np.asarray(aa, dtype=np.float64)
-    return Rotation.from_rotvec(aa.reshape(-1, 3)).as_matrix().reshape(*aa.shape[:-1], 3, 3)
+    """(..., 3) axis-angle → (..., 3, 3) float64 (the project's numpy conversion)."""
+    return rotations.rotvec_to_rotmat(np.asarray(aa, dtype=np.float64))
 
 
 def rotmat_to_rotvec_np(R: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) → (..., 3) axis-angle float64; R is re-orthonormalised first."""
-    from scipy.spatial.transform import Rotation
-
+    """(..., 3, 3) → (..., 3) axis-angle float64; R is re-orthonormalised first
+    (6D poses from the optimiser are only nearly orthonormal)."""
     R = np.asarray(R, dtype=np.float64)
     u, _, vt = np.linalg.svd(R.reshape(-1, 3, 3))
     d = np.sign(np.linalg.det(u @ vt))
     u[:, :, -1] *= d[:, None]
-    return Rotation.from_matrix(u @ vt).as_rotvec().reshape(*R.shape[:-2], 3)
+    return rotations.rotmat_to_rotvec(u @ vt).reshape(*R.shape[:-2], 3)
 
 
 def forward_kinematics(
