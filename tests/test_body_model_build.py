@@ -2,25 +2,19 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from mocapd.fitting.toy_body import make_toy_body
 from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS
+from tests.scripts import load_script
 
 J = {n: i for i, n in enumerate(SMPL_JOINTS)}
 
 
 @pytest.fixture(scope="module")
 def build():
-    path = Path(__file__).resolve().parent.parent / "tools" / "build_open_body.py"
-    spec = importlib.util.spec_from_file_location("build_open_body", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("tools/build_open_body.py", "build_open_body")
 
 
 def test_map_weights(build):

@@ -3,21 +3,16 @@ frame by frame with the open body (3D and the four views' 2D keypoints)."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
+
+from tests.scripts import load_script
 
 pytestmark = [pytest.mark.slow, pytest.mark.realdata]
 
 
 def _bench():
-    path = Path(__file__).resolve().parent.parent / "bench" / "fitting.py"
-    spec = importlib.util.spec_from_file_location("mocapd_bench_fitting", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("bench/fitting.py", "mocapd_bench_fitting")
 
 
 def test_demo_person_is_fitted(pose2sim_demo):
