@@ -59,34 +59,26 @@ def add_arguments(p) -> None:
 
 # ------------------------------------------------------------------ config
 def mcap_cameras(path: Path) -> list[str]:
-    """Camera names of a recording: its ``/<camera>/image`` topics, sorted (channel
-    order depends on which camera wrote first, so it is not stable)."""
-    from mcap.reader import make_reader
+    """Camera names of a recording (its ``/<camera>/image`` topics, sorted), also for a
+    recording cut off by a crash (no summary: the readable part is scanned)."""
+    from mocapd.drivers.recording import recording_cameras
 
     try:
-        with open(path, "rb") as f:
-            summary = make_reader(f).get_summary()
+        names = recording_cameras(path)
     except Exception as e:
-        raise MocapError(f"{path}: cannot read the MCAP summary: {e}") from e
-    names = []
-    chans = summary.channels.values() if summary is not None else []
-    for ch in sorted(chans, key=lambda c: c.id):
-        parts = ch.topic.strip("/").split("/")
-        if len(parts) == 2 and parts[1] == "image" and parts[0] not in names:
-            names.append(parts[0])
+        raise MocapError(f"{path}: cannot read the recording: {e}") from e
     if not names:
         raise MocapError(f"{path}: no /<camera>/image topic in this recording")
-    return sorted(names)
+    return names
 
 
 def mcap_calibration(path: Path) -> dict:
-    """The recording's ``/calibration`` (empty when it has none or no reader is available)."""
+    """The recording's ``/calibration`` (empty when it has none), read without decoding
+    the frames."""
+    from mocapd.drivers.recording import read_calibration
+
     try:
-        from mocapd.drivers.recording import read_recording
-    except ImportError:
-        return {}
-    try:
-        return dict(read_recording(path).calibration or {})
+        return dict(read_calibration(path) or {})
     except Exception as e:
         log.warning("%s: calibration not readable: %s", path, e)
         return {}

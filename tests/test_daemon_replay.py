@@ -200,3 +200,32 @@ def test_calibration_made_at_another_size_is_adapted_to_the_frames(tmp_path):
     assert adapted[names[0]].size_wh == (W, H)
     np.testing.assert_array_equal(adapted[names[0]].K, calib[names[0]].K)
     assert names[1] not in adapted
+
+
+def test_a_crashed_recording_still_names_its_cameras_and_calibration(tmp_path):
+    """A recording cut off by a crash has no MCAP summary: replay still finds its cameras
+    (by scanning) and its calibration (the first record on /calibration)."""
+    import time
+
+    from mocapd.daemon.replay import mcap_calibration, mcap_cameras
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder
+
+    calib = calibration_for(["camA", "camB"])
+    path = tmp_path / "cut.mcap"
+    from mocapd.daemon.config import RecordingConfig
+
+    rec = McapRecorder(path, RecordingConfig(chunk_bytes=20_000))  # small chunks: most survive the cut
+    rec.write_calibration(calib)
+    rng = np.random.default_rng(0)
+    for i in range(40):
+        for name in ("camB", "camA"):
+            img = rng.integers(0, 255, (48, 64, 3), dtype=np.uint8)
+            rec.write_frame(Frame(name, img, time.monotonic_ns(), seq=i))
+    rec.close()
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * 0.7)])  # the crash: no summary, no footer
+    assert mcap_cameras(path) == ["camA", "camB"]
+    got = mcap_calibration(path)
+    assert set(got) == {"camA", "camB"}
+    np.testing.assert_allclose(got["camB"].K, calib["camB"].K)
