@@ -587,6 +587,7 @@ class Pipeline:
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
         self._calib_lock = threading.Lock()
+        self._nonfinite_kp3d = 0
         self.workers = {c.name: _CameraWorker(self, c, self.calibration.get(c.name)) for c in cfg.cameras}
         self._src_alive = set(self.workers)
         self._sync_box: KeyedMailbox = KeyedMailbox("sync", lossless=lossless)  # one slot per camera
@@ -956,7 +957,10 @@ class Pipeline:
             _stage_error("fusion", e)
             kp3d = None
         if kp3d is not None and not np.isfinite(kp3d.xyz_m[kp3d.conf > 0]).all():
-            log.warning("fusion: non-finite 3D keypoints dropped")
+            self._nonfinite_kp3d += 1  # e.g. no reference bone seen: lifting could not fix the depth
+            n = self._nonfinite_kp3d
+            if n <= 3 or n % 100 == 0:
+                log.warning("fusion: non-finite 3D keypoints dropped (%d frame(s) so far)", n)
             kp3d = None
         if kp3d is not None and self.cfg.filter.enabled and self.cfg.filter.target == "keypoints":
             if kp3d.frame != getattr(self, "_kp_filter_frame", None):
