@@ -265,6 +265,7 @@ class RecordingConfig(Section):
     chunk_bytes: int = Field(1_000_000, gt=1000, description="MCAP chunk size cap (a crash loses at most one chunk)")
     chunk_seconds: float = Field(0.5, gt=0, description="close a chunk at least this often")
     frames: bool = Field(True, description="record camera frames")
+    masks: bool = Field(False, description="record the person masks with the keypoints (for A-NeRF; ~3-12 ms a frame more)")
     queue_refine: bool = Field(False, description="queue finished recordings for A-NeRF refinement")
 
 

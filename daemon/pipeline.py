@@ -107,11 +107,11 @@ def default_components() -> Components:
     def make_fitter(fcfg):
         return fitter_cls(load_body(fcfg.body), fcfg)
 
-    def make_detector(mcfg):
-        # the full-image person mask costs ~25 ms a frame and nothing downstream of
-        # the realtime path uses it (recordings do not store it)
+    def make_detector(mcfg, with_mask: bool = False):
+        # the full-image person mask costs 3-12 ms a frame and only a recording for the
+        # offline refinement uses it (recording.masks)
         try:
-            return detector_cls(mcfg, with_mask=False)
+            return detector_cls(mcfg, with_mask=with_mask)
         except TypeError:
             return detector_cls(mcfg)
 
@@ -386,7 +386,11 @@ class _CameraWorker:
     def prepare(self) -> None:
         """Load this camera's detector (slow: done for every camera before any source starts,
         so file sources replayed in real time start in step)."""
-        self.detector = self.pipe.comp.make_detector(self.pipe.cfg.model)
+        cfg = self.pipe.cfg
+        if self.pipe.recording_masks:
+            self.detector = self.pipe.comp.make_detector(cfg.model, with_mask=True)
+        else:
+            self.detector = self.pipe.comp.make_detector(cfg.model)
 
     def start(self) -> None:
         if self.detector is None:
@@ -565,6 +569,8 @@ class Pipeline:
         self.data_time = lossless if data_time is None else data_time
         self.on_result = on_result
         self.recording_path = Path(recording_path) if recording_path else None
+        # person masks are computed (and recorded) only for a recording that asks for them
+        self.recording_masks = bool(cfg.recording.masks and (cfg.recording.enabled or self.recording_path))
         self.metrics = PipelineMetrics(self.stats)
         self._dispatch = _Dispatcher()
         self._stop_intake = threading.Event()

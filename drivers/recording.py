@@ -15,6 +15,7 @@ topic                     schema                        payload
 ``/<camera>/calibration`` ``foxglove.CameraCalibration`` K, D, P of the camera
 ``/calibration``          ``mocapd.Calibration``        every camera, with R, t
 ``/<camera>/keypoints``   ``mocapd.Keypoints2p5D``      uv, rel. depth, conf
+``/<camera>/mask``        ``foxglove.CompressedImage``  person mask, 8-bit PNG (optional)
 ``/<camera>/annotations`` ``foxglove.ImageAnnotations`` the keypoints drawn on the image
 ``/keypoints3d``          ``mocapd.Keypoints3D``        xyz (m), conf, views
 ``/pose``                 ``mocapd.SmplPose``           SMPL pose, shape, joints
@@ -36,6 +37,7 @@ chunk held (a lower bound).
 from __future__ import annotations
 
 import base64
+import dataclasses
 import io
 import json
 import logging
@@ -80,6 +82,10 @@ def depth_topic(camera: str) -> str:
 
 def keypoints_topic(camera: str) -> str:
     return f"/{camera}/keypoints"
+
+
+def mask_topic(camera: str) -> str:
+    return f"/{camera}/mask"
 
 
 def camera_info_topic(camera: str) -> str:
@@ -420,6 +426,14 @@ class McapRecorder:
             "conf": _arr(kp.conf), "world_m": _arr(kp.world_m), "presence": _num(kp.presence)}, kp.timestamp_ns)
         self._write(annotations_topic(kp.camera), "foxglove.ImageAnnotations", annotations_payload(kp),
                     kp.timestamp_ns)
+        if kp.mask is not None:  # the person mask, for the offline refinement (A-NeRF)
+            m8 = (np.clip(np.nan_to_num(np.asarray(kp.mask, np.float32)), 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
+            ok, png = cv2.imencode(".png", m8)
+            if not ok:
+                raise RecordingError(f"cannot PNG-encode a person mask of {kp.camera}")
+            self._write(mask_topic(kp.camera), "foxglove.CompressedImage",
+                        {"timestamp": _time(kp.timestamp_ns), "frame_id": kp.camera, "format": "png",
+                         "seq": kp.seq, "data": base64.b64encode(png.tobytes()).decode("ascii")}, kp.timestamp_ns)
 
     def write_keypoints3d(self, kp: Keypoints3D) -> None:
         self._write(TOPIC_KEYPOINTS3D, "mocapd.Keypoints3D", {
@@ -770,6 +784,7 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
     rec = Recording(Path(path))
     scan = iter_recording(path)
     depth: dict[tuple[str, int], np.ndarray] = {}
+    masks: dict[tuple[str, int], np.ndarray] = {}
     for m in scan:
         rec.topics[m.topic] += 1
         p = m.payload
@@ -786,6 +801,10 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
             if images:
                 mm = decode_image(p, cv2.IMREAD_UNCHANGED)
                 depth[(parts[0], payload_ns(p, m.log_time_ns))] = mm.astype(np.float32) * 1e-3
+        elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "mask":
+            if images:
+                masks[(parts[0], payload_ns(p, m.log_time_ns))] = (
+                    decode_image(p, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0)
         elif m.schema == "mocapd.Keypoints2p5D":
             kp = decode_keypoints(p)
             rec.keypoints.setdefault(kp.camera, []).append(kp)
@@ -793,6 +812,12 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
             rec.keypoints3d.append(decode_keypoints3d(p))
         elif m.schema == "mocapd.SmplPose":
             rec.poses.setdefault(m.topic, []).append(decode_pose(p))
+    if masks:  # back onto their keypoints (same camera, same capture time)
+        for cam, kps in rec.keypoints.items():
+            for i, kp in enumerate(kps):
+                mk = masks.get((cam, kp.timestamp_ns))
+                if mk is not None:
+                    kps[i] = dataclasses.replace(kp, mask=mk)
     if depth:
         for cam, frames in rec.frames.items():
             for i, fr in enumerate(frames):
@@ -808,4 +833,5 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
 
 
 __all__ = ["McapRecorder", "Recording", "RecordedMessage", "ScanReport", "SCHEMAS", "iter_recording",
-           "read_recording", "read_calibration", "recording_cameras", "image_topic", "keypoints_topic", "depth_topic", "camera_info_topic"]
+           "read_recording", "read_calibration", "recording_cameras", "image_topic", "keypoints_topic", "depth_topic",
+           "mask_topic", "camera_info_topic"]

@@ -111,8 +111,9 @@ class FakeCamera:
 class FakeDetector:
     """uv = a fixed pattern moved by the frame's seq; ``meta`` flags: nan, none."""
 
-    def __init__(self, cfg=None):
+    def __init__(self, cfg=None, with_mask: bool = False):
         self.calls = 0
+        self.with_mask = with_mask
 
     def process(self, frame: Frame):
         self.calls += 1
@@ -121,7 +122,15 @@ class FakeDetector:
         uv = BASE_UV + 0.01 * frame.seq
         if frame.meta.get("nan"):
             uv = np.full_like(uv, np.nan)
-        return Keypoints2p5D(frame.camera, frame.timestamp_ns, uv, np.zeros(26), np.full(26, 0.9), seq=frame.seq)
+        mask = None
+        if self.with_mask:  # the person's box, as a soft mask of the frame's size
+            h, w = frame.image_bgr.shape[:2]
+            mask = np.zeros((h, w), np.float32)
+            x0, y0 = np.clip(np.floor(np.nanmin(BASE_UV, 0)).astype(int), 0, [w - 1, h - 1])
+            x1, y1 = np.clip(np.ceil(np.nanmax(BASE_UV, 0)).astype(int), 0, [w - 1, h - 1])
+            mask[y0:y1 + 1, x0:x1 + 1] = 1.0
+        return Keypoints2p5D(frame.camera, frame.timestamp_ns, uv, np.zeros(26), np.full(26, 0.9), seq=frame.seq,
+                             mask=mask)
 
     def reset(self):
         pass

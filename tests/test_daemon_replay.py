@@ -229,3 +229,31 @@ def test_a_crashed_recording_still_names_its_cameras_and_calibration(tmp_path):
     got = mcap_calibration(path)
     assert set(got) == {"camA", "camB"}
     np.testing.assert_allclose(got["camB"].K, calib["camB"].K)
+
+
+@pytest.mark.parametrize("masks", [False, True])
+def test_recording_masks_are_computed_and_recorded_only_when_asked(tmp_path, masks):
+    """recording.masks: perception makes the person masks and the recording keeps them with
+    the keypoints (the A-NeRF job reads them back); otherwise neither costs anything."""
+    from mocapd.daemon.config import load_config
+    from mocapd.drivers.recording import read_recording
+
+    base = load_config(None)
+    base = base.model_copy(update={"recording": base.recording.model_copy(update={"masks": masks})})
+    rig = FakeRig(fps=60, n_frames=8, file_time=True)
+    cfg = replay_config(_videos(tmp_path, 1), base, outputs=False)
+    out = tmp_path / "take.mcap"
+    from mocapd.drivers.recording import McapRecorder
+
+    comp = make_components(rig, [FakeSink(queue_len=100)], recorder=McapRecorder)
+    run_replay(cfg, fast=True, out_recording=out, components=comp)
+    rec = read_recording(out)
+    kps = [k for ks in rec.keypoints.values() for k in ks]
+    assert len(kps) == 8
+    if masks:
+        assert rec.topics["/cam0/mask"] == 8
+        m = kps[0].mask
+        assert m.shape == rec.frames["cam0"][0].image_bgr.shape[:2] and m.dtype == np.float32
+        assert 0 < m.mean() < 1 and set(np.unique(m)) <= {0.0, 1.0}
+    else:
+        assert "/cam0/mask" not in rec.topics and all(k.mask is None for k in kps)
