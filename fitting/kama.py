@@ -41,7 +41,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mocapd.fitting.kinematics import Kinematics, ShapeState, exp_and_right_jacobian
+from mocapd.fitting._jit import njit
+from mocapd.fitting.kinematics import (
+    Kinematics,
+    ShapeState,
+    _exp_jr_kernel,
+    exp_and_right_jacobian,
+)
 from mocapd.fitting.rotations import rotmat_between, rotmat_to_rotvec
 from mocapd.fitting.types import HALPE_INDEX, N_JOINTS, N_KP, SMPL_JOINTS
 
@@ -147,23 +153,57 @@ def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, int
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     w = np.asarray(w, dtype=np.float64)
-    ws = w.sum(-1, keepdims=True)
-    wn = w / np.where(ws > 0, ws, 1.0)
-    ac = a - np.einsum("...n,...nc->...c", wn, a)[..., None, :]
-    bc = b - np.einsum("...n,...nc->...c", wn, b)[..., None, :]
-    H = np.einsum("...n,...na,...nb->...ab", wn, ac, bc)  # sum w a b^T
-    U, S, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.swapaxes(-1, -2) @ U.swapaxes(-1, -2)))
-    d = np.where(d == 0, 1.0, d)
-    D = np.zeros(H.shape)
-    D[..., 0, 0] = 1.0
-    D[..., 1, 1] = 1.0
-    D[..., 2, 2] = d
-    R = Vt.swapaxes(-1, -2) @ D @ U.swapaxes(-1, -2)
-    s0 = S[..., 0]
-    rank = (S > 1e-9 * np.maximum(s0[..., None], 1e-300)).sum(-1) * (s0 > 1e-18)
-    R = np.where((ws[..., 0] > 0)[..., None, None], R, np.eye(3))
-    return R, np.asarray(rank)
+    bs, n = w.shape[:-1], w.shape[-1]
+    R, rank = _kabsch_kernel(
+        np.ascontiguousarray(np.broadcast_to(a, bs + (n, 3))).reshape(-1, n, 3),
+        np.ascontiguousarray(np.broadcast_to(b, bs + (n, 3))).reshape(-1, n, 3),
+        np.ascontiguousarray(w).reshape(-1, n),
+    )  # fmt: skip
+    return R.reshape(bs + (3, 3)), np.asarray(rank.reshape(bs))
+
+
+@njit
+def _kabsch_kernel(a, b, w):
+    """kabsch over (M, N, 3), (M, N, 3), (M, N) in compiled loops (LAPACK gesdd per set)."""
+    M, N = w.shape
+    R = np.empty((M, 3, 3))
+    rank = np.zeros(M, dtype=np.int64)
+    H = np.empty((3, 3))
+    for m in range(M):
+        ws = 0.0
+        for i in range(N):
+            ws += w[m, i]
+        if not ws > 0:
+            R[m] = np.eye(3)
+            continue
+        ca = np.zeros(3)
+        cb = np.zeros(3)
+        for i in range(N):
+            wn = w[m, i] / ws
+            for c in range(3):
+                ca[c] += wn * a[m, i, c]
+                cb[c] += wn * b[m, i, c]
+        H[:] = 0.0
+        for i in range(N):
+            wn = w[m, i] / ws
+            for r in range(3):
+                ar = wn * (a[m, i, r] - ca[r])
+                for c in range(3):
+                    H[r, c] += ar * (b[m, i, c] - cb[c])
+        U, S, Vt = np.linalg.svd(H)
+        V = Vt.T.copy()
+        Ut = U.T.copy()
+        d = np.sign(np.linalg.det(V @ Ut))
+        if d == 0:
+            d = 1.0
+        for r in range(3):
+            V[r, 2] *= d
+        R[m] = V @ Ut
+        s0 = S[0]
+        if s0 > 1e-18:
+            thr = 1e-9 * max(s0, 1e-300)
+            rank[m] = (S[0] > thr) + (S[1] > thr) + (S[2] > thr)
+    return R, rank
 
 
 def swing_between(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -175,36 +215,9 @@ def swing_between(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     (v = a x b, c = a . b for unit a, b). Antiparallel or zero inputs go through
     ``rotations.rotmat_between``.
     """
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    na = np.sqrt(np.einsum("ni,ni->n", a, a))
-    nb = np.sqrt(np.einsum("ni,ni->n", b, b))
-    au = a / np.where(na > 0, na, 1.0)[:, None]
-    bu = b / np.where(nb > 0, nb, 1.0)[:, None]
-    v = np.empty_like(au)
-    v[:, 0] = au[:, 1] * bu[:, 2] - au[:, 2] * bu[:, 1]
-    v[:, 1] = au[:, 2] * bu[:, 0] - au[:, 0] * bu[:, 2]
-    v[:, 2] = au[:, 0] * bu[:, 1] - au[:, 1] * bu[:, 0]
-    c = np.einsum("ni,ni->n", au, bu)
-    bad = (c < -1.0 + 1e-9) | (na <= 0) | (nb <= 0)
-    k = 1.0 / np.where(bad, 1.0, 1.0 + c)
-    n = a.shape[0]
-    R = np.zeros((n, 9))
-    R[:, 0] = c
-    R[:, 4] = c
-    R[:, 8] = c
-    R[:, 1] = -v[:, 2]
-    R[:, 2] = v[:, 1]
-    R[:, 3] = v[:, 2]
-    R[:, 5] = -v[:, 0]
-    R[:, 6] = -v[:, 1]
-    R[:, 7] = v[:, 0]
-    R = R.reshape(n, 3, 3) + k[:, None, None] * (v[:, :, None] * v[:, None, :])
-    s = np.sqrt(np.einsum("ni,ni->n", v, v))
-    ang = np.arctan2(s, c)
-    # aa = angle * v / |v|; for small s, angle/s -> 1 (+ s^2/6)
-    f = np.where(s > 1e-8, ang / np.where(s > 1e-8, s, 1.0), 1.0 + s * s / 6.0)
-    aa = v * f[:, None]
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    b = np.ascontiguousarray(b, dtype=np.float64)
+    R, aa, bad = _swing_kernel(a, b)
     if bad.any():
         Rb = rotmat_between(
             np.where(bad[:, None], a, 1.0)[bad], np.where(bad[:, None], b, 1.0)[bad]
@@ -212,6 +225,45 @@ def swing_between(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
         R[bad] = Rb
         aa[bad] = rotmat_to_rotvec(Rb)
     return R, aa
+
+
+@njit
+def _swing_kernel(a, b):
+    """swing_between's closed form in compiled loops -> (R, aa, bad (n,) for the fallback)."""
+    n = a.shape[0]
+    R = np.empty((n, 3, 3))
+    aa = np.empty((n, 3))
+    bad = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        na = np.sqrt(a[i, 0] ** 2 + a[i, 1] ** 2 + a[i, 2] ** 2)
+        nb = np.sqrt(b[i, 0] ** 2 + b[i, 1] ** 2 + b[i, 2] ** 2)
+        ia = 1.0 / na if na > 0 else 1.0
+        ib = 1.0 / nb if nb > 0 else 1.0
+        a0, a1, a2 = a[i, 0] * ia, a[i, 1] * ia, a[i, 2] * ia
+        b0, b1, b2 = b[i, 0] * ib, b[i, 1] * ib, b[i, 2] * ib
+        v0 = a1 * b2 - a2 * b1
+        v1 = a2 * b0 - a0 * b2
+        v2 = a0 * b1 - a1 * b0
+        c = a0 * b0 + a1 * b1 + a2 * b2
+        bd = (c < -1.0 + 1e-9) or (na <= 0) or (nb <= 0)
+        bad[i] = bd
+        k = 1.0 if bd else 1.0 / (1.0 + c)
+        v = (v0, v1, v2)
+        for r in range(3):
+            for q in range(3):
+                R[i, r, q] = k * v[r] * v[q] + (c if r == q else 0.0)
+        R[i, 0, 1] -= v2
+        R[i, 0, 2] += v1
+        R[i, 1, 0] += v2
+        R[i, 1, 2] -= v0
+        R[i, 2, 0] -= v1
+        R[i, 2, 1] += v0
+        sn = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        ang = np.arctan2(sn, c)
+        # aa = angle * v / |v|; for small s, angle/s -> 1 (+ s^2/6)
+        f = ang / sn if sn > 1e-8 else 1.0 + sn * sn / 6.0
+        aa[i, 0], aa[i, 1], aa[i, 2] = v0 * f, v1 * f, v2 * f
+    return R, aa, bad
 
 
 def procrustes_scale_trans(
@@ -334,26 +386,17 @@ class Kama:
         rows = [n for n in rows if c[HINGE[oc[n]][0]] > 0 and c[HINGE[oc[n]][1]] > 0]
         if not rows:
             return
-        mid = np.array([HINGE[oc[n]][0] for n in rows])
-        end = np.array([HINGE[oc[n]][1] for n in rows])
-        h = np.array([HINGE[oc[n]][2] for n in rows])
-        u = d_rest[rows] / np.sqrt(np.einsum("ni,ni->n", d_rest[rows], d_rest[rows]))[:, None]
-        Gsw = Gp[rows] @ L[rows]
-        d2 = X[end] - X[mid]
-        d2 /= np.maximum(np.sqrt(np.einsum("ni,ni->n", d2, d2)), 1e-18)[:, None]
-        d = np.einsum("nba,nb->na", Gsw, d2)  # observed child bone in the swing-only frame
-        r = Xbar[end] - Xbar[mid]
-        r /= np.maximum(np.sqrt(np.einsum("ni,ni->n", r, r)), 1e-18)[:, None]
-        # how far the observed child bone leaves the bone axis (0 = straight limb: ambiguous)
-        ud = _cross(u, d)
-        sinb = np.sqrt(np.einsum("ni,ni->n", ud, ud))
-        w = np.clip((sinb - _HINGE_SIN[0]) / (_HINGE_SIN[1] - _HINGE_SIN[0]), 0.0, 1.0)
-        if not np.any(w > 0):
+        mid = [HINGE[oc[n]][0] for n in rows]
+        end = [HINGE[oc[n]][1] for n in rows]
+        h = np.array([HINGE[oc[n]][2] for n in rows], dtype=np.float64)
+        Lt, a_t, near, on = _hinge_apply(d_rest[rows], Gp[rows], L[rows], X[end] - X[mid],
+                                   Xbar[end] - Xbar[mid], h, _HINGE_SIN[0], _HINGE_SIN[1])  # fmt: skip
+        if not on:
             return
-        tau = _hinge_twist_angle(u, h, d, r) * w
-        Lt = L[rows] @ exp_and_right_jacobian(u * tau[:, None], jac=False)[0]
         L[rows] = Lt
-        a_[rows] = log_rotmat(Lt)
+        a_[rows] = a_t
+        if near.any():  # within 1e-3 of pi: log_rotmat's careful branch
+            a_[rows] = log_rotmat(Lt)
 
     def _fill(self, X, c, cl, Xbar, kab):
         """Keypoints of FILL sets missing from a successful Kabsch fit, predicted rigidly."""
@@ -464,17 +507,68 @@ def _hinge_twist_angle(u, h, d, r):
     is reachable from its rest bone r by a rotation about the hinge axis h alone:
     ``h . R_u(-tau) d = h . r``, i.e. ``A cos tau + B sin tau = D`` (the smaller |tau|
     of the two solutions; 0 when the rest pose already satisfies it)."""
-    hu = np.einsum("ni,ni->n", h, u)
-    ud = np.einsum("ni,ni->n", u, d)
-    A = np.einsum("ni,ni->n", h, d) - hu * ud
-    B = -np.einsum("ni,ni->n", h, _cross(u, d))
-    D = np.einsum("ni,ni->n", h, r) - hu * ud
-    rho = np.sqrt(A * A + B * B)
-    phi0 = np.arctan2(B, A)
-    dl = np.arccos(np.clip(D / np.maximum(rho, 1e-12), -1.0, 1.0))
-    t1 = _wrap(phi0 + dl)
-    t2 = _wrap(phi0 - dl)
-    return np.where(np.abs(t1) <= np.abs(t2), t1, t2)
+    return _hinge_kernel(
+        *(np.ascontiguousarray(v, dtype=np.float64).reshape(-1, 3) for v in (u, h, d, r))
+    )
+
+
+@njit
+def _hinge_kernel(u, h, d, r):
+    n = u.shape[0]
+    out = np.empty(n)
+    for i in range(n):
+        hu = h[i, 0] * u[i, 0] + h[i, 1] * u[i, 1] + h[i, 2] * u[i, 2]
+        ud = u[i, 0] * d[i, 0] + u[i, 1] * d[i, 1] + u[i, 2] * d[i, 2]
+        A = h[i, 0] * d[i, 0] + h[i, 1] * d[i, 1] + h[i, 2] * d[i, 2] - hu * ud
+        c0 = u[i, 1] * d[i, 2] - u[i, 2] * d[i, 1]
+        c1 = u[i, 2] * d[i, 0] - u[i, 0] * d[i, 2]
+        c2 = u[i, 0] * d[i, 1] - u[i, 1] * d[i, 0]
+        B = -(h[i, 0] * c0 + h[i, 1] * c1 + h[i, 2] * c2)
+        D = h[i, 0] * r[i, 0] + h[i, 1] * r[i, 1] + h[i, 2] * r[i, 2] - hu * ud
+        rho = np.sqrt(A * A + B * B)
+        phi0 = np.arctan2(B, A)
+        dl = np.arccos(min(max(D / max(rho, 1e-12), -1.0), 1.0))
+        t1 = (phi0 + dl + np.pi) % (2 * np.pi) - np.pi
+        t2 = (phi0 - dl + np.pi) % (2 * np.pi) - np.pi
+        out[i] = t1 if abs(t1) <= abs(t2) else t2
+    return out
+
+
+@njit
+def _hinge_apply(dr, Gp, L, d2, r, h, s_lo, s_hi):
+    """_hinge's math for its rows: -> (L @ exp(tau u), its rotation vectors, near pi (n,),
+    any w > 0)."""
+    n = dr.shape[0]
+    u = np.empty((n, 3))
+    d = np.empty((n, 3))
+    rr = np.empty((n, 3))
+    w = np.empty(n)
+    on = False
+    for i in range(n):
+        nu = np.sqrt(dr[i, 0] ** 2 + dr[i, 1] ** 2 + dr[i, 2] ** 2)
+        nd = max(np.sqrt(d2[i, 0] ** 2 + d2[i, 1] ** 2 + d2[i, 2] ** 2), 1e-18)
+        nr = max(np.sqrt(r[i, 0] ** 2 + r[i, 1] ** 2 + r[i, 2] ** 2), 1e-18)
+        Gsw = Gp[i] @ L[i]
+        for c in range(3):
+            u[i, c] = dr[i, c] / nu
+            rr[i, c] = r[i, c] / nr
+        for c in range(3):  # observed child bone in the swing-only frame: Gsw^T d2
+            d[i, c] = (Gsw[0, c] * d2[i, 0] + Gsw[1, c] * d2[i, 1] + Gsw[2, c] * d2[i, 2]) / nd
+        c0 = u[i, 1] * d[i, 2] - u[i, 2] * d[i, 1]
+        c1 = u[i, 2] * d[i, 0] - u[i, 0] * d[i, 2]
+        c2 = u[i, 0] * d[i, 1] - u[i, 1] * d[i, 0]
+        sinb = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        w[i] = min(max((sinb - s_lo) / (s_hi - s_lo), 0.0), 1.0)
+        on = on or w[i] > 0
+    if not on:
+        return L, np.zeros((n, 3)), np.zeros(n, dtype=np.bool_), False
+    tau = _hinge_kernel(u, h, d, rr) * w
+    E = _exp_jr_kernel(u * tau.reshape(n, 1), False)[0]
+    Lt = np.empty((n, 3, 3))
+    for i in range(n):
+        Lt[i] = L[i] @ E[i]
+    out, near = _log_kernel(Lt)
+    return Lt, out, near, True
 
 
 def log_rotmat(R: np.ndarray) -> np.ndarray:
@@ -485,18 +579,29 @@ def log_rotmat(R: np.ndarray) -> np.ndarray:
     of pi the axis is ill-conditioned there and ``rotations.rotmat_to_rotvec``
     is used instead.
     """
-    v = 0.5 * np.stack(
-        [R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], -1
-    )
-    sn = np.sqrt(np.einsum("ni,ni->n", v, v))
-    cs = 0.5 * (R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2] - 1.0)
-    ang = np.arctan2(sn, cs)
-    f = np.where(sn > 1e-8, ang / np.where(sn > 1e-8, sn, 1.0), 1.0 + ang * ang / 6.0)
-    out = v * f[:, None]
-    near_pi = ang > np.pi - 1e-3
+    R = np.ascontiguousarray(R, dtype=np.float64)
+    out, near_pi = _log_kernel(R)
     if near_pi.any():
         out[near_pi] = rotmat_to_rotvec(R[near_pi])
     return out
+
+
+@njit
+def _log_kernel(R):
+    n = R.shape[0]
+    out = np.empty((n, 3))
+    near = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        v0 = 0.5 * (R[i, 2, 1] - R[i, 1, 2])
+        v1 = 0.5 * (R[i, 0, 2] - R[i, 2, 0])
+        v2 = 0.5 * (R[i, 1, 0] - R[i, 0, 1])
+        sn = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+        cs = 0.5 * (R[i, 0, 0] + R[i, 1, 1] + R[i, 2, 2] - 1.0)
+        ang = np.arctan2(sn, cs)
+        f = ang / sn if sn > 1e-8 else 1.0 + ang * ang / 6.0
+        out[i, 0], out[i, 1], out[i, 2] = v0 * f, v1 * f, v2 * f
+        near[i] = ang > np.pi - 1e-3
+    return out, near
 
 
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()

@@ -65,8 +65,47 @@ def exp_and_right_jacobian(theta: np.ndarray, jac: bool = True):
     ``R = I + sin(t)/t K + (1 - cos t)/t^2 K^2`` (same as ``rotations.rotvec_to_rotmat``,
     fused here with the right Jacobian for the hot path), written with the half angle
     ``h = sin(t/2)/t`` (``sin t / t = 2 h cos(t/2)``, ``(1 - cos t)/t^2 = 2 h^2``: no
-    cancellation); Taylor below 1e-4 rad.
+    cancellation); Taylor below 1e-4 rad. One compiled kernel (:func:`_exp_jr_kernel`).
     """
+    th = np.ascontiguousarray(theta, dtype=np.float64).reshape(-1, 3)
+    R, Jr = _exp_jr_kernel(th, bool(jac))
+    return R, (Jr if jac else None)
+
+
+@njit
+def _exp_jr_kernel(theta, jac):
+    n = theta.shape[0]
+    R = np.empty((n, 3, 3))
+    Jr = np.empty((n if jac else 0, 3, 3))
+    for j in range(n):
+        x, y, z = theta[j, 0], theta[j, 1], theta[j, 2]
+        t2 = x * x + y * y + z * z
+        if t2 < 1e-8:  # t < 1e-4: Taylor
+            h = 0.5 - t2 / 48.0
+            ch = 1.0 - t2 / 8.0
+            cc = 1.0 / 6.0 - t2 / 120.0
+        else:
+            t = np.sqrt(t2)
+            sh = np.sin(0.5 * t)
+            ch = np.cos(0.5 * t)
+            h = sh / t
+            cc = (t - 2.0 * sh * ch) / (t2 * t)
+        a = 2.0 * h * ch
+        b = 2.0 * h * h
+        K = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
+        v = (x, y, z)
+        for r in range(3):
+            for s in range(3):
+                k2 = v[r] * v[s] - (t2 if r == s else 0.0)
+                e = 1.0 if r == s else 0.0
+                R[j, r, s] = e + a * K[r][s] + b * k2
+                if jac:
+                    Jr[j, r, s] = e - b * K[r][s] + cc * k2
+    return R, Jr
+
+
+def exp_and_right_jacobian_numpy(theta: np.ndarray, jac: bool = True):
+    """:func:`exp_and_right_jacobian` in numpy (reference for the tests)."""
     t2 = np.einsum("ni,ni->n", theta, theta)
     t = np.sqrt(t2)
     small = t < 1e-4

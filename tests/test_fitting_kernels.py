@@ -112,3 +112,34 @@ def test_read_only_install_uses_the_mocapd_cache(tmp_path):
     assert out.returncode == 0, out.stderr
     assert out.stdout.split()[-1] == str(tmp_path / "cache" / "numba")
     assert list((tmp_path / "cache" / "numba").rglob("*.nbi")), "no numba cache index written"
+
+
+def test_exp_kernel_and_kama_helpers_match_numpy():
+    from mocapd.fitting.kama import kabsch, log_rotmat, swing_between
+    from mocapd.fitting.kinematics import exp_and_right_jacobian, exp_and_right_jacobian_numpy
+    from mocapd.fitting.rotations import rotmat_between, rotvec_to_rotmat
+
+    rng = np.random.default_rng(6)
+    th = rng.normal(scale=1.0, size=(40, 3))
+    th[0] = 0.0
+    th[1] = [1e-6, 0.0, 0.0]
+    R, Jr = exp_and_right_jacobian(th)
+    R0, Jr0 = exp_and_right_jacobian_numpy(th)
+    np.testing.assert_allclose(R, R0, atol=1e-14)
+    np.testing.assert_allclose(Jr, Jr0, atol=1e-14)
+    assert exp_and_right_jacobian(th, jac=False)[1] is None
+    np.testing.assert_allclose(log_rotmat(rotvec_to_rotmat(th)), th, atol=1e-9)
+    a, b = rng.normal(size=(20, 3)), rng.normal(size=(20, 3))
+    b[0] = -a[0]  # antiparallel: the fallback
+    Rs, aa = swing_between(a, b)
+    np.testing.assert_allclose(Rs[1:], rotmat_between(a[1:], b[1:]), atol=1e-12)
+    np.testing.assert_allclose(rotvec_to_rotmat(aa), Rs, atol=1e-12)
+    bu = b[0] / np.linalg.norm(b[0])
+    np.testing.assert_allclose(Rs[0] @ (a[0] / np.linalg.norm(a[0])), bu, atol=1e-12)
+    # batched Kabsch (leading batch shape) equals one set at a time
+    P = rng.normal(size=(2, 3, 6, 3))
+    Q = P @ rotvec_to_rotmat(rng.normal(size=3)).T + 0.01 * rng.normal(size=P.shape)
+    W = rng.uniform(0.1, 1.0, size=(2, 3, 6))
+    Rb, rk = kabsch(P, Q, W)
+    assert Rb.shape == (2, 3, 3, 3) and rk.shape == (2, 3) and (rk == 3).all()
+    np.testing.assert_allclose(Rb[1, 2], kabsch(P[1, 2], Q[1, 2], W[1, 2])[0], atol=1e-14)
