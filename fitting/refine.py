@@ -55,36 +55,92 @@ _EYE3 = np.eye(3)
 
 
 @njit
-def _normal_3d(Jt, Jb, kp, X, sel, wq, s, t, n_params, i_s, hess):
-    """L3D alone: residuals ``r = wq (s kp + t - X)`` of the selected keypoints and their
-    Jacobian D (rows pre-weighted) -> (cost = |r|^2, H = D^T D (or (0, 0)), g = D^T r).
-    Jt (26, 3, 72), Jb (26, 3, B) or (0, 3, B) (shape not fitted); columns: theta, betas,
-    scale (``i_s``), translation."""
+def _normal_eq(Jt, Jb, kp, X, sel, wq3, s, t, n_params, i_s, has3, Ks, Rs, ts, uvs, vconf,
+               w_2d, hess):  # fmt: skip
+    """Data terms (L3D and the L2D views) of the selected keypoints ``sel``: residuals r,
+    their Jacobian Jd (rows pre-weighted) -> (cost = |r|^2, H = Jd^T Jd (or (0, 0)),
+    g = Jd^T r).
+
+    Jt (26, 3, 72), Jb (26, 3, B) or (0, 3, B) (shape not fitted), kp (26, 3) model-space
+    keypoints; columns of x: theta, betas, scale (``i_s``), translation. L3D (``has3``):
+    ``wq3 (s kp + t - X)``. View v (Ks, Rs (V, 3, 3), ts (V, 3), uvs (V, 26, 2), vconf
+    (V, 26)): ``sqrt(w_2d c) (proj_v(s kp + t) - uv)`` for its keypoints with c > 0 (0 rows
+    behind the camera), du/dP = (K[:2] - u K[2]) / h_z R."""
     n = sel.shape[0]
     nt = Jt.shape[2]
     nb = Jb.shape[2] if Jb.shape[0] > 0 else 0
-    D = np.zeros((3 * n, n_params))
-    r = np.empty(3 * n)
-    for q in range(n):
-        k = sel[q]
-        w = wq[q]
-        sw = s * w
-        for a in range(3):
-            row = 3 * q + a
-            for c in range(nt):
-                D[row, c] = sw * Jt[k, a, c]
-            for c in range(nb):
-                D[row, nt + c] = sw * Jb[k, a, c]
-            D[row, i_s] = kp[k, a] * w
-            D[row, i_s + 1 + a] = w
-            r[row] = (s * kp[k, a] + t[a] - X[k, a]) * w
+    nv = Ks.shape[0]
+    rows = 3 * n if has3 else 0
+    for v in range(nv):
+        for q in range(n):
+            if vconf[v, sel[q]] > 0:
+                rows += 2
+    Jd = np.zeros((rows, n_params))
+    r = np.empty(rows)
+    row = 0
+    if has3:
+        for q in range(n):
+            k = sel[q]
+            w = wq3[q]
+            sw = s * w
+            for a in range(3):
+                for c in range(nt):
+                    Jd[row, c] = sw * Jt[k, a, c]
+                for c in range(nb):
+                    Jd[row, nt + c] = sw * Jb[k, a, c]
+                Jd[row, i_s] = kp[k, a] * w
+                Jd[row, i_s + 1 + a] = w
+                r[row] = (s * kp[k, a] + t[a] - X[k, a]) * w
+                row += 1
+    P = np.empty(3)
+    M = np.empty((2, 3))
+    for v in range(nv):
+        K = Ks[v]
+        R = Rs[v]
+        for q in range(n):
+            k = sel[q]
+            cf = vconf[v, k]
+            if not cf > 0:
+                continue
+            for a in range(3):
+                P[a] = s * kp[k, a] + t[a]
+            h = np.zeros(3)
+            for a in range(3):
+                xc = ts[v, a] + R[a, 0] * P[0] + R[a, 1] * P[1] + R[a, 2] * P[2]
+                for b in range(3):
+                    h[b] += K[b, a] * xc
+            front = h[2] > 1e-6
+            hz = h[2] if front else 1.0
+            wq = np.sqrt(w_2d * cf) if front else 0.0
+            u0 = h[0] / hz
+            u1 = h[1] / hz
+            r[row] = (u0 - uvs[v, k, 0]) * wq
+            r[row + 1] = (u1 - uvs[v, k, 1]) * wq
+            f = wq / hz
+            for b in range(3):  # M = du/dXc R
+                d0 = (K[0, 0] - u0 * K[2, 0]) * R[0, b] + (K[0, 1] - u0 * K[2, 1]) * R[1, b]
+                d0 += (K[0, 2] - u0 * K[2, 2]) * R[2, b]
+                d1 = (K[1, 0] - u1 * K[2, 0]) * R[0, b] + (K[1, 1] - u1 * K[2, 1]) * R[1, b]
+                d1 += (K[1, 2] - u1 * K[2, 2]) * R[2, b]
+                M[0, b] = f * d0
+                M[1, b] = f * d1
+            for j in range(2):
+                m0, m1, m2 = s * M[j, 0], s * M[j, 1], s * M[j, 2]
+                for c in range(nt):
+                    Jd[row + j, c] = m0 * Jt[k, 0, c] + m1 * Jt[k, 1, c] + m2 * Jt[k, 2, c]
+                for c in range(nb):
+                    Jd[row + j, nt + c] = m0 * Jb[k, 0, c] + m1 * Jb[k, 1, c] + m2 * Jb[k, 2, c]
+                Jd[row + j, i_s] = M[j, 0] * kp[k, 0] + M[j, 1] * kp[k, 1] + M[j, 2] * kp[k, 2]
+                for a in range(3):
+                    Jd[row + j, i_s + 1 + a] = M[j, a]
+            row += 2
     cost = 0.0
-    for i in range(3 * n):
+    for i in range(rows):
         cost += r[i] * r[i]
-    Dt = D.T
-    g = Dt @ r
+    Jdt = Jd.T
+    g = Jdt @ r
     if hess:
-        H = Dt @ D
+        H = Jdt @ Jd
     else:
         H = np.zeros((0, 0))
     return cost, H, g
@@ -257,56 +313,30 @@ class Refiner:
         sel, wq3, allk = self._prep(fd)
         views = fd.views if self.w_2d > 0 else ()
         has3 = self.w_3d > 0 and sel.size > 0
-        rs, Js = [], []
-        fast = jac and has3 and not views  # L3D alone: one compiled kernel
-        if fast:
-            cost, H, g = _normal_3d(
-                st.J_theta, st.J_beta if self.fit_shape else self._no_beta, st.kp,
-                fd._prep_cache[4], sel,
-                wq3, float(s), t, self.n_params, self._i_s, hess,
+        if jac:  # data terms and their normal equations: one compiled kernel
+            xc, vk = self._views(fd, views)
+            cost, H, g = _normal_eq(
+                st.J_theta, st.J_beta if self.fit_shape else self._no_beta, st.kp, xc, sel,
+                wq3, float(s), t, self.n_params, self._i_s, has3, *vk, self.w_2d, hess,
             )  # fmt: skip
-        elif jac:
-            # dP/dx of the selected keypoints; pre-weighted for L3D when it is the only term
-            Jt = st.J_theta if allk else st.J_theta[sel]
-            kps = st.kp if allk else st.kp[sel]
-            n = kps.shape[0]
-            pre = has3 and not views
-            D = np.empty((n, 3, self.n_params))
-            sw = (s * wq3)[:, None, None] if pre else s
-            np.multiply(Jt, sw, out=D[:, :, :_NT])
-            if self.fit_shape:
-                np.multiply(st.J_beta if allk else st.J_beta[sel], sw, out=D[:, :, self._sl_beta])
-            if pre:
-                D[:, :, self._i_s] = kps * wq3[:, None]
-                D[:, :, self._sl_t] = _EYE3 * wq3[:, None, None]
-            else:
-                D[:, :, self._i_s] = kps
-                D[:, :, self._sl_t] = _EYE3
-        if has3 and not fast:
-            Pd = P - fd.x if allk else P[sel] - fd.x[sel]
-            Pd *= wq3[:, None]
-            rs.append(Pd.ravel())
-            if jac:
-                Js.append((D if pre else D * wq3[:, None, None]).reshape(-1, self.n_params))
-        for v in views:
-            vs = np.nonzero(v.conf[sel] > 0)[0]
-            if not vs.size:
-                continue
-            Xc = P[sel[vs]] @ v.R.T + v.t
-            h = Xc @ v.K.T
-            front = h[:, 2] > 1e-6
-            hz = np.where(front, h[:, 2], 1.0)
-            u = h[:, :2] / hz[:, None]
-            wq = np.sqrt(self.w_2d * v.conf[sel[vs]]) * front
-            rs.append(((u - v.uv[sel[vs]]) * wq[:, None]).ravel())
-            if jac:
-                # du/dXc = (K[:2] - u K[2]) / h_z ; du/dP = du/dXc R
-                dudX = (v.K[None, :2, :] - u[:, :, None] * v.K[None, 2:3, :]) * (wq / hz)[
-                    :, None, None
-                ]
-                Js.append((dudX @ v.R @ D[vs]).reshape(-1, self.n_params))
-        if not fast:
-            r_d = rs[0] if len(rs) == 1 else (np.concatenate(rs) if rs else np.zeros(0))
+        else:
+            rs = []
+            if has3:
+                Pd = P - fd.x if allk else P[sel] - fd.x[sel]
+                Pd *= wq3[:, None]
+                rs.append(Pd.ravel())
+            for v in views:
+                vs = np.nonzero(v.conf[sel] > 0)[0]
+                if not vs.size:
+                    continue
+                Xc = P[sel[vs]] @ v.R.T + v.t
+                h = Xc @ v.K.T
+                front = h[:, 2] > 1e-6
+                hz = np.where(front, h[:, 2], 1.0)
+                u = h[:, :2] / hz[:, None]
+                wq = np.sqrt(self.w_2d * v.conf[sel[vs]]) * front
+                rs.append(((u - v.uv[sel[vs]]) * wq[:, None]).ravel())
+            r_d = np.concatenate(rs) if rs else np.zeros(0)
             cost = float(r_d @ r_d)
         # priors (block-diagonal / diagonal: added to H directly)
         if self.w_pose > 0:
@@ -333,11 +363,6 @@ class Refiner:
             cost += self.w_temporal * float(dth @ dth)
         if not jac:
             return cost, None, None
-        if not fast:
-            Jd = Js[0] if len(Js) == 1 else (
-                np.concatenate(Js) if Js else np.zeros((0, self.n_params))
-            )  # fmt: skip
-            g = Jd.T @ r_d
         if self.w_pose > 0:
             g[:_NT] += self.w_pose * pg.ravel()
         if self.fit_shape and self.w_shape > 0:
@@ -346,8 +371,6 @@ class Refiner:
             g[:_NT] += self.w_temporal * dth
         if not hess:
             return cost, None, g
-        if not fast:
-            H = Jd.T @ Jd
         # constant diagonal: pull to rest, shape prior, temporal term
         H.flat[:: self.n_params + 1] += self._diag_t if temporal else self._diag
         if self.w_pose > 0 and pHl is not None:
@@ -361,10 +384,26 @@ class Refiner:
         if pr is None or pr[0] != self.w_3d:
             conf = np.asarray(fd.conf, dtype=np.float64)
             sel = np.nonzero(conf > 0)[0]
-            pr = (self.w_3d, sel, np.sqrt(self.w_3d * conf[sel]), sel.size == conf.size,
-                  np.ascontiguousarray(fd.x, dtype=np.float64))  # fmt: skip
+            pr = (self.w_3d, sel, np.sqrt(self.w_3d * conf[sel]), sel.size == conf.size)
             fd._prep_cache = pr
         return pr[1], pr[2], pr[3]
+
+    def _views(self, fd: FrameData, views):
+        """(keypoints (26, 3) contiguous, stacked views (K, R, t, uv, conf)) of a frame,
+        cached on the FrameData."""
+        c = getattr(fd, "_views_cache", None)
+        if c is None or c[0] is not views:
+            nv, n = len(views), fd.conf.shape[0]
+            vk = (
+                np.array([v.K for v in views], dtype=np.float64).reshape(nv, 3, 3),
+                np.array([v.R for v in views], dtype=np.float64).reshape(nv, 3, 3),
+                np.array([v.t for v in views], dtype=np.float64).reshape(nv, 3),
+                np.array([v.uv for v in views], dtype=np.float64).reshape(nv, n, 2),
+                np.array([v.conf for v in views], dtype=np.float64).reshape(nv, n),
+            )  # fmt: skip
+            c = (views, np.ascontiguousarray(fd.x, dtype=np.float64), vk)
+            fd._views_cache = c
+        return c[1], c[2]
 
     def loss_grad(self, state: FitState, fd: FrameData) -> tuple[float, np.ndarray]:
         """(L, dL/dx) at ``state`` (x = pack(state)); for tests and Adam."""

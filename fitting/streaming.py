@@ -159,7 +159,8 @@ class StreamingFitter:
                 np.zeros((N_JOINTS, 3)), self._betas.copy(), 1.0, np.zeros(3)
             )
             return self._pose(kp, st, "lost", {"fit": (time.perf_counter() - t0) * 1e3})
-        views = views_for(kp, cameras, min_conf=self.cfg.min_conf)
+        # (no L2D weight: the views would not be used)
+        views = views_for(kp, cameras, min_conf=self.cfg.min_conf) if self.cfg.w_2d > 0 else []
         timings: dict = {}
         tracking = "tracking"
         warm = self._prev is not None and not self._lost

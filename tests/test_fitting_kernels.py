@@ -59,17 +59,31 @@ def test_limit_kernel_matches_numpy():
     assert n_active > 10
 
 
-def test_normal_equations_kernel_matches_dense(body):
-    """The L3D-only kernel (H = D^T D, g = D^T r) against the same normal equations
-    built from the dense residual Jacobian (finite differences of the residuals)."""
-    ref = Refiner(body, w_pose=0.0, w_shape=0.0)
+@pytest.mark.parametrize("with_views", [False, True])
+def test_normal_equations_kernel_matches_dense(body, with_views):
+    """The data-term kernel (H = J^T J, g = J^T r; L3D, and L2D on two views) against the
+    same normal equations built from the residuals' finite-difference Jacobian."""
+    from mocapd.fitting.refine import View
+    from mocapd.fitting.rotations import rotvec_to_rotmat
+
+    ref = Refiner(body, w_pose=0.0, w_shape=0.0, w_2d=1e-3)
     rng = np.random.default_rng(5)
     st = FitState(rng.normal(scale=0.3, size=(24, 3)), rng.normal(size=ref.nb), 1.1,
                   np.array([0.1, -0.2, 3.0]))  # fmt: skip
     conf = rng.uniform(0.2, 1.0, 26)
     conf[[3, 7]] = 0.0
     x0 = ref.kin.forward(st.theta, ref.kin.shape(st.betas)).kp * 1.1 + st.trans
-    fd = FrameData(x0 + rng.normal(scale=0.02, size=(26, 3)), conf)
+    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
+    views = []
+    if with_views:
+        for rv, tv in (([0, 0.3, 0], [0.5, 0, 0.5]), ([0.1, -0.4, 0.05], [-0.8, 0.1, 0.6])):
+            Rv = rotvec_to_rotmat(np.array(rv))
+            vc = rng.uniform(0.3, 1.0, 26)
+            vc[[1, 9]] = 0.0
+            Xc = x0 @ Rv.T + tv
+            uv = Xc[:, :2] / Xc[:, 2:] * 800 + [320, 240] + rng.normal(scale=3, size=(26, 2))
+            views.append(View(K, Rv, np.array(tv, dtype=float), uv, vc))
+    fd = FrameData(x0 + rng.normal(scale=0.02, size=(26, 3)), conf, views)
     x = ref.pack(st)
     cost, H, g = ref.evaluate(x, fd)
     sel = np.nonzero(conf > 0)[0]
@@ -77,7 +91,14 @@ def test_normal_equations_kernel_matches_dense(body):
     def resid(xx):
         s_ = ref.unpack(xx)
         kp = ref.kin.forward(s_.theta, ref.kin.shape(s_.betas)).kp * s_.scale + s_.trans
-        return ((kp[sel] - fd.x[sel]) * np.sqrt(500.0 * conf[sel])[:, None]).ravel()
+        out = [((kp[sel] - fd.x[sel]) * np.sqrt(500.0 * conf[sel])[:, None]).ravel()]
+        for v in views:
+            vs = sel[v.conf[sel] > 0]
+            h = (kp[vs] @ v.R.T + v.t) @ v.K.T
+            out.append(
+                ((h[:, :2] / h[:, 2:] - v.uv[vs]) * np.sqrt(1e-3 * v.conf[vs])[:, None]).ravel()
+            )
+        return np.concatenate(out)
 
     r = resid(x)
     J = np.empty((r.size, x.size))
