@@ -1,6 +1,8 @@
 """numba set-up for the fitting kernels (kinematics, refinement, prior).
 
-``njit`` = ``numba.njit(cache=True, fastmath=False)``: compiled code is cached on disk, in
+``njit`` = ``numba.njit(cache=True, fastmath=False, nogil=True)`` (the kernels touch no
+Python object, so the daemon's other stage threads run while a fit computes): compiled
+code is cached on disk, in
 ``__pycache__`` beside the module when that is writable, else (a read-only install) in
 ``<mocapd cache dir>/numba`` (``mocapd.daemon.datasets.cache_dir()``); a user's
 ``NUMBA_CACHE_DIR`` wins. Without any writable place the kernels are compiled in memory
@@ -43,8 +45,9 @@ warnings.filterwarnings("ignore", message=r"Cannot cache compiled function", cat
 
 
 def njit(fn):
-    """``numba.njit(cache=True, fastmath=False)``; in-memory only when no cache place exists."""
+    """``numba.njit(cache=True, fastmath=False, nogil=True)``; in-memory only when no cache
+    place exists."""
     try:
-        return numba.njit(cache=True, fastmath=False)(fn)
+        return numba.njit(cache=True, fastmath=False, nogil=True)(fn)
     except RuntimeError:  # "cannot cache function ...: no locator available"
-        return numba.njit(cache=False, fastmath=False)(fn)
+        return numba.njit(cache=False, fastmath=False, nogil=True)(fn)

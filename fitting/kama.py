@@ -351,6 +351,12 @@ class Kama:
         self._alt_from, self._alt_to = np.array(Wf), np.array(Wt)
         self._alt_diff = self._alt_to - self._alt_from
         self._stages = [(st, np.array(st), self.parents[list(st)]) for st in _STAGES]
+        # compile (or load from numba's disk cache) every kernel now, not on a live frame:
+        # the rest keypoints with bent elbows/knees pass through all of them
+        th = np.zeros((N_JOINTS, 3))
+        for name in ("l_knee", "r_knee", "l_elbow", "r_elbow"):
+            th[_J[name]] = (0.5, 0.0, 0.0) if "knee" in name else (0.0, 0.5, 0.0)
+        self(self.kin.forward(th).kp, np.ones(N_KP))
 
     def _shape(self, betas) -> tuple[ShapeState, np.ndarray]:
         key = b"" if betas is None else np.asarray(betas, np.float64).tobytes()
