@@ -91,6 +91,8 @@ def demo_config(videos: list[Path], out: Path, config: str | None = None):
         {"kind": "websocket", "name": "websocket", "host": "127.0.0.1", "tcp_port": WS_PORT},
     ]
     d["preview"] = {**d["preview"], "port": 0}
+    # the demo's recording is the one `mocapd refine` / bench/anerf.py refine: keep the masks
+    d["recording"] = {**d["recording"], "masks": True}
     base = validate_dict(d, str(out / "demo.toml"))
     return replay_config(videos, base)
 
