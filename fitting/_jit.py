@@ -17,9 +17,10 @@ import warnings
 from pathlib import Path
 
 import numba
+import numpy as np
 from numba.core.errors import NumbaWarning
 
-__all__ = ["njit"]
+__all__ = ["njit", "carray"]
 
 
 def _cache_dir_setup() -> None:
@@ -51,3 +52,12 @@ def njit(fn):
         return numba.njit(cache=True, fastmath=False, nogil=True)(fn)
     except RuntimeError:  # "cannot cache function ...: no locator available"
         return numba.njit(cache=False, fastmath=False, nogil=True)(fn)
+
+
+def carray(x, dtype=np.float64) -> np.ndarray:
+    """``x`` as a C-contiguous, writable array of ``dtype`` (a copy only when needed).
+
+    numba compiles one specialisation per array type, and layout and read-only-ness are part
+    of it: normalising the kernels' inputs keeps them at the one warmed specialisation (a
+    read-only BodyPose array would otherwise compile anew, seconds, on a live frame)."""
+    return np.require(x, dtype=dtype, requirements=("C", "W"))

@@ -41,7 +41,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mocapd.fitting._jit import njit
+from mocapd.fitting._jit import carray, njit
 from mocapd.fitting.kinematics import (
     Kinematics,
     ShapeState,
@@ -155,9 +155,9 @@ def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, int
     w = np.asarray(w, dtype=np.float64)
     bs, n = w.shape[:-1], w.shape[-1]
     R, rank = _kabsch_kernel(
-        np.ascontiguousarray(np.broadcast_to(a, bs + (n, 3))).reshape(-1, n, 3),
-        np.ascontiguousarray(np.broadcast_to(b, bs + (n, 3))).reshape(-1, n, 3),
-        np.ascontiguousarray(w).reshape(-1, n),
+        carray(np.broadcast_to(a, bs + (n, 3))).reshape(-1, n, 3),
+        carray(np.broadcast_to(b, bs + (n, 3))).reshape(-1, n, 3),
+        carray(w).reshape(-1, n),
     )  # fmt: skip
     return R.reshape(bs + (3, 3)), np.asarray(rank.reshape(bs))
 
@@ -215,8 +215,8 @@ def swing_between(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     (v = a x b, c = a . b for unit a, b). Antiparallel or zero inputs go through
     ``rotations.rotmat_between``.
     """
-    a = np.ascontiguousarray(a, dtype=np.float64)
-    b = np.ascontiguousarray(b, dtype=np.float64)
+    a = carray(a)
+    b = carray(b)
     R, aa, bad = _swing_kernel(a, b)
     if bad.any():
         Rb = rotmat_between(
@@ -513,9 +513,7 @@ def _hinge_twist_angle(u, h, d, r):
     is reachable from its rest bone r by a rotation about the hinge axis h alone:
     ``h . R_u(-tau) d = h . r``, i.e. ``A cos tau + B sin tau = D`` (the smaller |tau|
     of the two solutions; 0 when the rest pose already satisfies it)."""
-    return _hinge_kernel(
-        *(np.ascontiguousarray(v, dtype=np.float64).reshape(-1, 3) for v in (u, h, d, r))
-    )
+    return _hinge_kernel(*(carray(v).reshape(-1, 3) for v in (u, h, d, r)))
 
 
 @njit
@@ -585,7 +583,7 @@ def log_rotmat(R: np.ndarray) -> np.ndarray:
     of pi the axis is ill-conditioned there and ``rotations.rotmat_to_rotvec``
     is used instead.
     """
-    R = np.ascontiguousarray(R, dtype=np.float64)
+    R = carray(R)
     out, near_pi = _log_kernel(R)
     if near_pi.any():
         out[near_pi] = rotmat_to_rotvec(R[near_pi])

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mocapd.fitting._jit import njit
+from mocapd.fitting._jit import carray, njit
 from mocapd.fitting.types import N_JOINTS, N_KP
 
 __all__ = ["Kinematics", "ShapeState", "FKState", "right_jacobian", "exp_and_right_jacobian"]
@@ -67,7 +67,7 @@ def exp_and_right_jacobian(theta: np.ndarray, jac: bool = True):
     ``h = sin(t/2)/t`` (``sin t / t = 2 h cos(t/2)``, ``(1 - cos t)/t^2 = 2 h^2``: no
     cancellation); Taylor below 1e-4 rad. One compiled kernel (:func:`_exp_jr_kernel`).
     """
-    th = np.ascontiguousarray(theta, dtype=np.float64).reshape(-1, 3)
+    th = carray(theta).reshape(-1, 3)
     R, Jr = _exp_jr_kernel(th, bool(jac))
     return R, (Jr if jac else None)
 
@@ -294,12 +294,12 @@ class Kinematics:
     def __init__(self, body) -> None:
         self.body = body
         par = np.asarray(body.parents, dtype=np.int64)
-        self.parents = par
+        self.parents = carray(par, np.int64)
         self.n_betas = int(body.n_betas)
         pr = body.kp_pairs
-        self.kp_idx = np.asarray(pr.kp_index, dtype=np.int64)
-        self.j_idx = np.asarray(pr.joint_index, dtype=np.int64)
-        self.c = np.asarray(pr.c, dtype=np.float64)
+        self.kp_idx = carray(pr.kp_index, np.int64)
+        self.j_idx = carray(pr.joint_index, np.int64)
+        self.c = carray(pr.c)
         self.p_t = np.asarray(pr.p_template, dtype=np.float64)
         self.p_d = np.asarray(pr.p_dirs, dtype=np.float64)
         self.p_pose = None if pr.p_posedirs is None else np.asarray(pr.p_posedirs, np.float64)
@@ -415,10 +415,11 @@ class Kinematics:
         """Keypoints (and Jacobians) for local axis-angle ``theta`` (24, 3) (one compiled
         kernel, :func:`_fk_kernel`)."""
         s = shape or self._rest_shape
-        theta = np.ascontiguousarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
+        theta = carray(theta).reshape(N_JOINTS, 3)
         R, G, g, kp, Jt, Jb = _fk_kernel(
-            theta, s.o, s.q, self.parents, self._perm, self.j_idx, self.kp_idx, self.c,
-            self._p_pose2, self.dO, self.dq, N_KP, bool(jac), bool(jac_beta),
+            theta, carray(s.o), carray(s.q), self.parents, self._perm, self.j_idx,
+            self.kp_idx, self.c, self._p_pose2, self.dO, self.dq, N_KP, bool(jac),
+            bool(jac_beta),
         )  # fmt: skip
         st = FKState(R, G, g, kp)
         if jac:

@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mocapd.fitting._jit import njit
+from mocapd.fitting._jit import carray, njit
 from mocapd.fitting.types import N_JOINTS, SMPL_JOINTS
 
 __all__ = ["LIMITS_DEG", "TWIST_AXIS", "PosePrior", "swing_twist_params", "sample_limited_poses"]
@@ -360,7 +360,7 @@ class PosePrior:
         the constant ``w_rest I`` per limited joint. ``jac=False``: ``(cost, None, None)``.
         Either way ``last_active`` (n,) and ``last_r2`` (n,) (squared limit residuals) are
         left for the caller. One compiled kernel (:func:`_limit_kernel`)."""
-        th = np.ascontiguousarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
+        th = carray(theta).reshape(N_JOINTS, 3)
         cost, g, Hl, act, r2 = _limit_kernel(th, self._perm_rows, self._lo_t, self._hi_t,
                                              self._Ap, self._An, self.w_limit, self.w_rest,
                                              bool(jac))  # fmt: skip

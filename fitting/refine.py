@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mocapd.fitting._jit import njit
+from mocapd.fitting._jit import carray, njit
 from mocapd.fitting.kinematics import Kinematics
 from mocapd.fitting.prior import PosePrior
 from mocapd.fitting.types import N_JOINTS, N_KP
@@ -401,7 +401,7 @@ class Refiner:
                 np.array([v.uv for v in views], dtype=np.float64).reshape(nv, n, 2),
                 np.array([v.conf for v in views], dtype=np.float64).reshape(nv, n),
             )  # fmt: skip
-            c = (views, np.ascontiguousarray(fd.x, dtype=np.float64), vk)
+            c = (views, carray(fd.x), vk)
             fd._views_cache = c
         return c[1], c[2]
 

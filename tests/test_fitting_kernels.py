@@ -164,3 +164,32 @@ def test_exp_kernel_and_kama_helpers_match_numpy():
     Rb, rk = kabsch(P, Q, W)
     assert Rb.shape == (2, 3, 3, 3) and rk.shape == (2, 3) and (rk == 3).all()
     np.testing.assert_allclose(Rb[1, 2], kabsch(P[1, 2], Q[1, 2], W[1, 2])[0], atol=1e-14)
+
+
+def test_read_only_and_strided_inputs_compile_nothing_new(body):
+    """Kernels see one array type whatever the caller passes (a read-only BodyPose array, a
+    strided view): no new numba specialisation, i.e. no compile on a live frame."""
+    from mocapd.fitting import kama as kama_mod
+    from mocapd.fitting import kinematics, prior, refine
+    from mocapd.fitting.kama import Kama
+
+    k = Kama(body)
+    ref = Refiner(body, kin=k.kin)
+    kernels = [kinematics._fk_kernel, kinematics._exp_jr_kernel, prior._limit_kernel,
+               refine._normal_eq, kama_mod._kabsch_kernel, kama_mod._swing_kernel,
+               kama_mod._log_kernel]  # fmt: skip
+    n0 = [len(f.signatures) for f in kernels]
+    rng = np.random.default_rng(7)
+    th = rng.normal(scale=0.3, size=(24, 6))[:, ::2]  # strided
+    th_ro = np.array(th)
+    th_ro.flags.writeable = False
+    x = k.kin.forward(th_ro).kp + [0.0, 0.0, 3.0]
+    x.flags.writeable = False
+    conf = np.ones(26)
+    conf.flags.writeable = False
+    r = k(x, conf)
+    st = FitState(th_ro, np.zeros(ref.nb), r.scale, r.trans)
+    ref.solve_lm(st, FrameData(x, conf), iters=2)
+    k.kin.forward(th, jac=True, jac_beta=True)
+    ref.prior.limit_terms(th_ro)
+    assert [len(f.signatures) for f in kernels] == n0
