@@ -150,32 +150,7 @@ def _fk_kernel(theta, o, q, parents, order, j_idx, kp_idx, c, p_pose, dO, dq, n_
     dq (N, 3, B). -> R, G (24, 3, 3), g (24, 3), kp (n_kp, 3), J_theta (n_kp, 3, 72),
     J_beta (n_kp, 3, B) (empty when not asked)."""
     nj = theta.shape[0]
-    R = np.empty((nj, 3, 3))
-    Mw = np.empty((nj, 3, 3))  # Jr, then G Jr
-    for j in range(nj):
-        x, y, z = theta[j, 0], theta[j, 1], theta[j, 2]
-        t2 = x * x + y * y + z * z
-        if t2 < 1e-8:  # t < 1e-4: Taylor
-            h = 0.5 - t2 / 48.0
-            ch = 1.0 - t2 / 8.0
-            cc = 1.0 / 6.0 - t2 / 120.0
-        else:
-            t = np.sqrt(t2)
-            sh = np.sin(0.5 * t)
-            ch = np.cos(0.5 * t)
-            h = sh / t
-            cc = (t - 2.0 * sh * ch) / (t2 * t)
-        a = 2.0 * h * ch
-        b = 2.0 * h * h
-        # K = [theta]x, K^2 = theta theta^T - t2 I
-        K = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
-        v = (x, y, z)
-        for r in range(3):
-            for s in range(3):
-                k2 = v[r] * v[s] - (t2 if r == s else 0.0)
-                e = 1.0 if r == s else 0.0
-                R[j, r, s] = e + a * K[r][s] + b * k2
-                Mw[j, r, s] = e - b * K[r][s] + cc * k2
+    R, Mw = _exp_jr_kernel(theta, True)  # Mw: Jr, then G Jr
     G = np.empty((nj, 3, 3))
     g = np.empty((nj, 3))
     for jj in range(nj):
