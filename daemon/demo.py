@@ -264,23 +264,13 @@ def main(args) -> int:
     save_calibration(calib, out / "calibration.toml")
     if not args.realtime:
         cfg = cfg.model_copy(update={"cameras": [c.model_copy(update={"realtime": False}) for c in cfg.cameras]})
-    preview = None
-    if not args.no_preview:
-        try:
-            from mocapd.daemon.preview import PreviewServer
+    from mocapd.daemon.preview import serve_for_cli
 
-            preview = PreviewServer.from_config(cfg.preview).start()
-            print(f"preview: {preview.url}", flush=True)
-        except Exception as e:  # the page is optional
-            print(f"(preview not available: {e})", flush=True)
-    print(f"replaying {len(used)} view(s) {names} ({'realtime' if args.realtime else 'every frame'}) -> "
-          f"VMC udp://127.0.0.1:{VMC_PORT}, WebSocket ws://127.0.0.1:{WS_PORT}", flush=True)
-    try:
+    with serve_for_cli(cfg.preview, enabled=not args.no_preview, optional=True) as preview:
+        print(f"replaying {len(used)} view(s) {names} ({'realtime' if args.realtime else 'every frame'}) -> "
+              f"VMC udp://127.0.0.1:{VMC_PORT}, WebSocket ws://127.0.0.1:{WS_PORT}", flush=True)
         run = run_replay(cfg, fast=not args.realtime, calibration=calib, out_recording=out / "demo.mcap",
                          max_frames=args.max_frames, preview=preview)
-    finally:
-        if preview is not None:
-            preview.stop()
     if not run.results:
         raise MocapError("the demo processed no frame")
     poses = save_npz_deterministic(out / "poses.npz", results_to_arrays(run.results, run.cameras))

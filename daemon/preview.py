@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import contextlib
 import json
 import logging
 import mimetypes
@@ -349,3 +350,26 @@ class PreviewServer:
                            "w": img.shape[1], "h": img.shape[0],
                            "jpeg_b64": base64.b64encode(buf.tobytes()).decode("ascii"),
                            "kp": kp_list, "skeleton": skel})
+
+
+@contextlib.contextmanager
+def serve_for_cli(cfg, enabled: bool = True, optional: bool = False):
+    """For the replay and demo verbs: serve the page while the block runs and print its URL
+    (``preview: http://...``, which tools/screenshot_preview.py reads). Yields the server,
+    or None when not enabled — or, with ``optional``, when it cannot start (said plainly)."""
+    if not enabled:
+        yield None
+        return
+    try:
+        server = PreviewServer.from_config(cfg).start()
+    except OSError as e:
+        if not optional:
+            raise
+        print(f"(preview not available: {e})", flush=True)
+        yield None
+        return
+    print(f"preview: {server.url}", flush=True)
+    try:
+        yield server
+    finally:
+        server.stop()

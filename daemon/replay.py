@@ -277,18 +277,11 @@ def main(args) -> int:
         calib = load_calibration_any(args.calib)
     elif cfg.cameras[0].kind == "mcap":
         calib = mcap_calibration(Path(cfg.cameras[0].path)) or None
-    preview = None
-    if args.preview:
-        from mocapd.daemon.preview import PreviewServer
+    from mocapd.daemon.preview import serve_for_cli
 
-        preview = PreviewServer.from_config(cfg.preview).start()
-        print(f"preview: {preview.url}", flush=True)
-    try:
+    with serve_for_cli(cfg.preview, enabled=args.preview) as preview:
         run = run_replay(cfg, fast=not args.realtime, calibration=calib, out_recording=args.out_recording,
                          max_frames=args.max_frames, preview=preview)
-    finally:
-        if preview is not None:
-            preview.stop()
     if not run.results:
         raise MocapError("no frame was processed (is the input readable?)")
     save_npz_deterministic(args.out_poses, results_to_arrays(run.results, run.cameras))

@@ -274,3 +274,20 @@ def test_skeleton_behind_the_camera_is_not_drawn(server):
         server.publish_view(f, kp)
         fr = recv_type(ws, "frame")
         assert fr["skeleton"] is None and fr["kp"][0] == [100.0, 100.0, 1.0]
+
+
+def test_serve_for_cli_prints_the_url_and_says_when_the_port_is_taken(capsys):
+    from mocapd.daemon.config import PreviewConfig
+    from mocapd.daemon.preview import serve_for_cli
+
+    with serve_for_cli(PreviewConfig(port=0)) as s:
+        assert urllib.request.urlopen(s.url).status == 200
+        busy = PreviewConfig(port=s.port)
+        with serve_for_cli(busy, optional=True) as none:
+            assert none is None
+        with pytest.raises(OSError), serve_for_cli(busy):
+            pass
+    out = capsys.readouterr().out
+    assert f"preview: {s.url}" in out and "preview not available" in out
+    with serve_for_cli(PreviewConfig(), enabled=False) as off:
+        assert off is None
