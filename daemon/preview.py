@@ -5,9 +5,9 @@ each camera's latest frame with the detected keypoints and the fitted skeleton
 projected over it, an orbitable 3D view of the skeleton, fps, latency and the
 tracking state, and an emergency-stop button.
 
-Capture is never slowed by the page: ``publish_frame`` / ``publish_pose`` only
-store the latest value and wake the server's own threads (O(1), no encoding on
-the caller). JPEG encoding runs on the preview's encoder thread at
+Capture is never slowed by the page: ``publish_view`` (a perceived frame with
+its keypoints) and ``publish_pose`` only store the latest value and wake the
+server's own threads (O(1), no encoding on the caller). JPEG encoding runs on the preview's encoder thread at
 ``jpeg_fps``; poses go out at full rate. Every client has its own latest-value
 slot per stream, so a slow client only ever misses stale values and never
 holds another back.
@@ -137,8 +137,6 @@ class PreviewServer:
         with self._lock:
             self._views[frame.camera] = (time.monotonic(), frame, keypoints)
         self._wake.set()
-
-    publish_frame = publish_view  # a frame without keypoints is a view with none
 
     def publish_pose(self, pose) -> None:
         """Latest pose; sent at full rate, but a busy server loop gets only the newest

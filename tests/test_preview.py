@@ -88,7 +88,7 @@ def test_feed_hello_pose_frame_and_estop(server):
         p = recv_type(ws, "pose")
         assert p["seq"] == 7 and len(p["joints"]) == 24 and p["tracking"] == "tracking"
         f, kp = frame_and_kp()
-        server.publish_frame(f, kp)
+        server.publish_view(f, kp)
         fr = recv_type(ws, "frame")
         assert fr["camera"] == "cam0" and (fr["w"], fr["h"]) == (640, 480)
         assert fr["kp"][0] == [100.0, 100.0, 1.0]
@@ -135,7 +135,7 @@ def test_non_finite_values_never_reach_the_page(server):
         uv[1] = np.nan
         conf = kp.conf.copy()
         conf[1] = 0.8
-        server.publish_frame(f, Keypoints2p5D("cam0", f.timestamp_ns, uv, np.zeros(26), conf))
+        server.publish_view(f, Keypoints2p5D("cam0", f.timestamp_ns, uv, np.zeros(26), conf))
         deadline = time.monotonic() + 5
         while True:
             m = _strict_json(ws.recv(timeout=deadline - time.monotonic()))
@@ -184,7 +184,7 @@ def test_page_draws_feed_and_estop_reaches_daemon(server, browser, tmp_path):
     deadline = time.monotonic() + 15
     while time.monotonic() < deadline:
         server.publish_pose(p0)
-        server.publish_frame(f, kp)
+        server.publish_view(f, kp)
         if browser.evaluate("!!document.getElementById('cam-cam0') && (window.__poses || 0) > 0 && "
                             "document.getElementById('cam-cam0').width === 640"):
             break
