@@ -97,7 +97,7 @@ def run(views: int, seconds: float) -> dict:
 class _NullDetector:
     """Fixed keypoints at no cost: what is left is the daemon's own work."""
 
-    def __init__(self, cfg=None):
+    def __init__(self, cfg=None, with_mask=False):
         import numpy as np
 
         from mocapd.fitting.types import Keypoints2p5D

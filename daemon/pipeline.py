@@ -62,7 +62,7 @@ class Components:
     """Factories of every part the pipeline joins (swap any for a fake)."""
 
     open_camera: Callable[..., Any]  # (CameraConfig, CameraModel | None) -> CameraSource
-    make_detector: Callable[..., Any]  # (ModelConfig) -> obj with .process(Frame) -> Keypoints2p5D | None, .reset()
+    make_detector: Callable[..., Any]  # (ModelConfig, with_mask=bool) -> obj with .process(Frame) -> Keypoints2p5D | None, .reset()
     lift: Callable[..., Keypoints3D]  # (Keypoints2p5D, CameraModel, depth_m=None) -> Keypoints3D (camera frame)
     triangulate: Callable[..., tuple]  # (cams, uv (C,N,2), conf (C,N), min_views=2) -> (xyz, conf, used)
     make_fitter: Callable[..., Any]  # (FittingConfig) -> obj with .fit(Keypoints3D, cameras) -> BodyPose, .reset(), .body
@@ -110,10 +110,7 @@ def default_components() -> Components:
     def make_detector(mcfg, with_mask: bool = False):
         # the full-image person mask costs 3-12 ms a frame and only a recording for the
         # offline refinement uses it (recording.masks)
-        try:
-            return detector_cls(mcfg, with_mask=with_mask)
-        except TypeError:
-            return detector_cls(mcfg)
+        return detector_cls(mcfg, with_mask=with_mask)
 
     return Components(
         open_camera=open_camera,
@@ -387,10 +384,7 @@ class _CameraWorker:
         """Load this camera's detector (slow: done for every camera before any source starts,
         so file sources replayed in real time start in step)."""
         cfg = self.pipe.cfg
-        if self.pipe.recording_masks:
-            self.detector = self.pipe.comp.make_detector(cfg.model, with_mask=True)
-        else:
-            self.detector = self.pipe.comp.make_detector(cfg.model)
+        self.detector = self.pipe.comp.make_detector(cfg.model, with_mask=self.pipe.recording_masks)
 
     def start(self) -> None:
         if self.detector is None:

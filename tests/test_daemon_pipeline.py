@@ -348,7 +348,7 @@ def test_a_failing_start_stops_what_it_started():
     sink = FakeSink()
     comp = make_components(FakeRig(), [sink])
 
-    def no_detector(cfg):
+    def no_detector(cfg, with_mask=False):
         raise ModelError("model file missing")
 
     comp.make_detector = no_detector
