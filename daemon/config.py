@@ -205,6 +205,9 @@ class OutputConfig(Section):
     mit_ranges: tuple[float, float, float, float, float] = Field(
         (12.5, 50.0, 25.0, 500.0, 5.0),
         description="cubemars: firmware ranges p_max rad, v_max rad/s, t_max N m, kp_max, kd_max (AK70-10)")
+    heartbeat_timeout_s: float = Field(
+        1.0, ge=0, le=10, description="odrive: a node silent this long, reporting an axis error, or out of closed "
+        "loop this long after enable is a device fault (reported, reconnected); 0 = don't read heartbeats")
     host: str = Field("127.0.0.1", description="network sinks: address to send to / bind")
     udp_port: int | None = Field(None, gt=0, lt=65536, description="vmc: UDP port (default 39539)")
     tcp_port: int | None = Field(None, ge=0, lt=65536, description="websocket: TCP port (default 8479; 0 = any free)")

@@ -232,6 +232,7 @@ class HardwareSink(Sink):
         self.safe_offs = 0
         self._off_applied = False
         self._next_retry = 0.0
+        self._connected_at = 0.0
         self._backoff = 0.1
         self._next_input_poll = 0.0
         self.last_command: np.ndarray | None = None
@@ -268,7 +269,9 @@ class HardwareSink(Sink):
             return
         if self.reconnects or self.sent:
             log.info("output %s: reconnected", self.name)
-        self.connected, self._backoff = True, 0.1
+        # the backoff resets once the link has carried commands for a second: a device that opens
+        # and then faults at once is retried ever more slowly
+        self.connected, self._connected_at = True, now
         self.reconnects += 1
         self._off_applied = self.latch.tripped
         # the device may have power-cycled: start again from neutral with the ramp
@@ -303,6 +306,7 @@ class HardwareSink(Sink):
         if not self.connected:
             return
         try:
+            self.driver.poll_status(now)
             if out is None:
                 if not self._off_applied:
                     self.driver.safe_off()
@@ -316,6 +320,8 @@ class HardwareSink(Sink):
             self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi))
             self.last_command = out
             self.sent += 1
+            if now - self._connected_at >= 1.0:
+                self._backoff = 0.1
             self._rate.tick(now)
         except DeviceError as e:
             self._lost(e, now)

@@ -118,6 +118,20 @@ class CanLink:
         self.frames_sent += 1
         self.bytes_sent += len(data)
 
+    def receive(self, limit: int = 256) -> list:
+        """The frames waiting on the bus (never blocks; at most ``limit``)."""
+        import can
+
+        if self.bus is None:
+            raise DeviceIOError(f"CAN {self.channel} is not open")
+        out = []
+        try:
+            while len(out) < limit and (m := self.bus.recv(timeout=0)) is not None:
+                out.append(m)
+        except (can.CanError, OSError, ValueError) as e:
+            raise DeviceIOError(f"CAN {self.channel}: receive failed: {e}") from e
+        return out
+
     def close(self) -> None:
         b, self.bus = self.bus, None
         if b is not None:
@@ -206,6 +220,10 @@ class Driver:
 
     def send(self, commands: np.ndarray) -> None:
         self.link.write(self.encode(commands))
+
+    def poll_status(self, now: float) -> None:
+        """Read what the device reported since the last tick; raise DeviceIOError on a fault
+        (the sink then reports it and reconnects). ``now``: the sink's clock, seconds."""
 
     def encode(self, commands: np.ndarray) -> bytes:
         raise NotImplementedError
@@ -308,7 +326,22 @@ class _CanDriver(Driver):
 
 
 class OdriveDriver(_CanDriver):
+    """Set_Input_Pos per node, and the nodes' heartbeats read every tick.
+
+    With ``heartbeat_timeout_s`` > 0 a fault is raised (the sink reports it and reconnects, which
+    asks for closed loop again) when a node reports an axis error, when it is not in closed loop
+    ``heartbeat_timeout_s`` after it was asked to be, or when no heartbeat came from it for that
+    long. Errors are never cleared by mocapd: a latched ODrive error needs a person."""
+
     kind = "odrive"
+
+    def __init__(self, cfg, config_dir=None):
+        super().__init__(cfg, config_dir)
+        self.timeout = float(cfg.heartbeat_timeout_s)
+        self.heartbeats: dict[int, odrive.Heartbeat] = {}
+        self._seen: dict[int, float] = {}
+        self._since: float | None = None  # sink time of the first poll after open / enable
+        self._enabled = False
 
     def frames(self, commands):
         return [(odrive.arbitration_id(int(i), odrive.SET_INPUT_POS), odrive.set_input_pos(float(v)), False)
@@ -318,11 +351,50 @@ class OdriveDriver(_CanDriver):
         for i in self.index:
             self.link.write(odrive.arbitration_id(int(i), odrive.SET_AXIS_STATE), odrive.set_axis_state(state))
 
+    def open(self):
+        super().open()
+        # frames sent while the link was down are gone: start afresh (a faulted node says so again
+        # within one heartbeat period; until then it ignores position commands anyway)
+        self.heartbeats.clear()
+        self._seen.clear()
+        self._since = None
+
     def enable(self):
         self._state(odrive.AXIS_STATE_CLOSED_LOOP)
+        self._enabled, self._since = True, None
 
     def safe_off(self):
         self._state(odrive.AXIS_STATE_IDLE)
+        self._enabled = False
+
+    def poll_status(self, now):
+        if self.timeout <= 0:
+            return
+        if self._since is None:
+            self._since = now
+        for m in self.link.receive():
+            hb = odrive.parse_heartbeat(m.arbitration_id, bytes(m.data)) if not m.is_extended_id else None
+            if hb is not None and hb.node_id in self.nodes:
+                self.heartbeats[hb.node_id] = hb
+                self._seen[hb.node_id] = now
+        where = "ODrive node"
+        for n in self.nodes:
+            hb = self.heartbeats.get(n)
+            if hb is not None and hb.axis_error:
+                raise DeviceIOError(f"{where} {n} reports axis error 0x{hb.axis_error:08x} ({hb.state_name}); "
+                                    "clear it on the ODrive (odrivetool or Clear_Errors)")
+            last = self._seen.get(n, self._since)
+            if now - last > self.timeout:
+                raise DeviceIOError(f"{where} {n}: no heartbeat for {now - last:.2f} s (wiring, node id, bitrate "
+                                    "or can.heartbeat_rate_ms; heartbeat_timeout_s = 0 stops reading them)")
+            if (self._enabled and hb is not None and hb.axis_state != odrive.AXIS_STATE_CLOSED_LOOP
+                    and now - self._since > self.timeout):
+                raise DeviceIOError(f"{where} {n} is in {hb.state_name}, not closed loop, "
+                                    f"{now - self._since:.2f} s after it was asked")
+
+    @property
+    def nodes(self) -> list[int]:
+        return [int(i) for i in self.index]
 
 
 class CubemarsDriver(_CanDriver):

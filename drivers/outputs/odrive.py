@@ -6,12 +6,56 @@ Source: ODrive docs/can-protocol.rst and tools/odrive-cansimple.dbc.
 from __future__ import annotations
 
 import struct
+from dataclasses import dataclass
 
 SET_AXIS_STATE = 0x007
 HEARTBEAT = 0x001
 SET_INPUT_POS = 0x00C
 AXIS_STATE_IDLE = 1
 AXIS_STATE_CLOSED_LOOP = 8
+AXIS_STATES = {0: "undefined", 1: "idle", 2: "startup sequence", 3: "full calibration", 4: "motor calibration",
+               6: "encoder index search", 7: "encoder offset calibration", 8: "closed loop", 9: "lockin spin",
+               10: "encoder dir find", 11: "homing", 12: "encoder hall polarity calibration",
+               13: "encoder hall phase calibration"}
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    """Heartbeat (cmd 0x001, sent by the ODrive every ``can.heartbeat_rate_ms``, 100 ms by default)."""
+
+    node_id: int
+    axis_error: int
+    axis_state: int
+    procedure_result: int
+    trajectory_done: bool
+
+    @property
+    def state_name(self) -> str:
+        return AXIS_STATES.get(self.axis_state, f"state {self.axis_state}")
+
+
+def split_id(arbitration_id: int) -> tuple[int, int]:
+    """(node_id, cmd_id) of an 11-bit CAN Simple id."""
+    return (arbitration_id >> 5) & 0x3F, arbitration_id & 0x1F
+
+
+def parse_heartbeat(arbitration_id: int, data: bytes) -> Heartbeat | None:
+    """The heartbeat in a received frame (uint32 Axis_Error, uint8 Axis_State, uint8 Procedure_Result,
+    uint8 Trajectory_Done_Flag), or None when the frame is something else."""
+    node, cmd = split_id(arbitration_id)
+    if cmd != HEARTBEAT or len(data) < 5:
+        return None
+    err, state = struct.unpack_from("<IB", data)
+    proc = data[5] if len(data) > 5 else 0
+    done = bool(data[6] & 1) if len(data) > 6 else False
+    return Heartbeat(node, err, state, proc, done)
+
+
+def heartbeat(node_id: int, axis_error: int, axis_state: int, procedure_result: int = 0,
+              trajectory_done: bool = True) -> tuple[int, bytes]:
+    """(id, data) of a heartbeat as an ODrive sends it (for fakes and bus tools)."""
+    return arbitration_id(node_id, HEARTBEAT), struct.pack("<IBBBx", axis_error, axis_state, procedure_result,
+                                                           int(trajectory_done))
 
 
 def arbitration_id(node_id: int, cmd_id: int) -> int:

@@ -1,0 +1,156 @@
+"""ODrive heartbeats: axis errors, silent nodes and a node falling out of closed loop are device
+faults that the sink reports and retries; a fake ODrive on python-can's virtual bus answers
+Set_Axis_State and sends heartbeats the way the firmware does (CAN Simple, heartbeat cmd 0x001)."""
+
+import struct
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from mocapd.daemon.config import OutputConfig
+from mocapd.daemon.sinks import HardwareSink
+from mocapd.drivers.outputs import odrive
+from mocapd.drivers.outputs.hardware import make_driver
+from mocapd.drivers.outputs.retarget import Retargeter
+
+sys.path.insert(0, str(Path(__file__).parent))
+from outputs_common import channels, make_pose  # noqa: E402
+
+
+class FakeOdrive:
+    """Nodes that take Set_Axis_State (closed loop is refused while an axis error is latched),
+    count Set_Input_Pos frames and send a heartbeat per node on each ``pump``."""
+
+    def __init__(self, channel: str, nodes, answer=None):
+        self.bus = can.Bus(channel, interface="virtual")
+        self.state = dict.fromkeys(nodes, odrive.AXIS_STATE_IDLE)
+        self.error = dict.fromkeys(nodes, 0)
+        self.positions = dict.fromkeys(nodes, 0)
+        self.answer = set(nodes if answer is None else answer)
+
+    def pump(self):
+        while (m := self.bus.recv(0)) is not None:
+            node, cmd = m.arbitration_id >> 5, m.arbitration_id & 0x1F
+            if node not in self.state:
+                continue
+            if cmd == odrive.SET_AXIS_STATE:
+                want = struct.unpack_from("<I", bytes(m.data))[0]
+                if not (want == odrive.AXIS_STATE_CLOSED_LOOP and self.error[node]):
+                    self.state[node] = want
+            elif cmd == odrive.SET_INPUT_POS:
+                self.positions[node] += 1
+        for n in sorted(self.answer):
+            fid, data = odrive.heartbeat(n, self.error[n], self.state[n])
+            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+    def fault(self, node, err):
+        self.error[node], self.state[node] = err, odrive.AXIS_STATE_IDLE
+
+    def close(self):
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def rig(request):
+    chan = f"odhb-{request.node.name}"
+    made = []
+
+    def make(n=2, answer=None, **kw):
+        cfg = OutputConfig(kind="odrive", port=chan, interface="virtual", channels=channels("odrive", n),
+                           ramp_s=0.1, **kw)
+        sink = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+        fake = FakeOdrive(chan, [c.index for c in cfg.channels], answer)
+        made.append((sink, fake))
+        return sink, fake
+
+    yield make
+    for sink, fake in made:
+        sink.driver.close()
+        fake.close()
+
+
+def run(sink, fake, t0, seconds, dt=0.01, pump_every=10):
+    """Tick the sink on its own clock; the fake answers every ``pump_every`` ticks (100 ms)."""
+    t, k = t0, 0
+    while t < t0 + seconds - 1e-9:
+        sink.submit(make_pose(np.full((24, 3), 0.3)))
+        sink._tick(t)
+        if k % pump_every == 0:
+            fake.pump()
+        t, k = t + dt, k + 1
+    return t
+
+
+def test_heartbeat_parsing_round_trips_and_ignores_other_frames():
+    fid, data = odrive.heartbeat(5, 0x40, odrive.AXIS_STATE_CLOSED_LOOP, 2, True)
+    assert fid == (5 << 5) | 1 and len(data) == 8
+    assert data[:4] == bytes.fromhex("40 00 00 00")  # little endian uint32
+    hb = odrive.parse_heartbeat(fid, data)
+    assert (hb.node_id, hb.axis_error, hb.axis_state, hb.procedure_result, hb.trajectory_done) == (5, 0x40, 8, 2, True)
+    assert hb.state_name == "closed loop"
+    assert odrive.parse_heartbeat(odrive.arbitration_id(5, odrive.SET_INPUT_POS), data) is None
+
+
+def test_healthy_nodes_run_without_faults(rig):
+    sink, fake = rig()
+    run(sink, fake, 0.0, 2.0)
+    st = sink.stats()
+    assert st["connected"] and st["errors"] == 0 and st["commands_sent"] == 200
+    assert set(fake.state.values()) == {odrive.AXIS_STATE_CLOSED_LOOP}
+    assert all(v >= 150 for v in fake.positions.values())
+    assert set(sink.driver.heartbeats) == set(fake.state)
+
+
+def test_axis_error_is_reported_retried_and_recovers_once_cleared(rig):
+    sink, fake = rig()
+    t = run(sink, fake, 0.0, 0.5)
+    node = sorted(fake.state)[1]
+    fake.fault(node, 0x40)  # motor failed
+    t = run(sink, fake, t, 0.3)
+    st = sink.stats()
+    assert not st["connected"] and st["errors"] >= 1
+    assert f"node {node} reports axis error 0x00000040" in sink.last_error
+    # the error stays latched: the sink keeps retrying (backoff) and keeps reporting
+    sent = sink.sent
+    t = run(sink, fake, t, 3.0)
+    assert sink.stats()["errors"] >= 2 and sink.sent - sent < 100
+    fake.error[node] = 0  # a person cleared it
+    t = run(sink, fake, t, 4.0)
+    st = sink.stats()
+    assert st["connected"] and st["reconnects"] >= 1
+    assert fake.state[node] == odrive.AXIS_STATE_CLOSED_LOOP  # the reconnect asked for closed loop again
+    sent = sink.sent
+    run(sink, fake, t, 0.5)
+    assert sink.sent - sent == 50
+
+
+def test_a_silent_node_is_a_fault_unless_heartbeats_are_off(rig):
+    sink, fake = rig(answer=[1])
+    run(sink, fake, 0.0, 1.5)
+    assert sink.stats()["errors"] >= 1 and "node 2: no heartbeat" in sink.last_error
+    sink2, fake2 = rig(answer=[], heartbeat_timeout_s=0)
+    run(sink2, fake2, 0.0, 1.5)
+    st = sink2.stats()
+    assert st["connected"] and st["errors"] == 0 and st["commands_sent"] == 150
+
+
+def test_leaving_closed_loop_without_an_error_is_reported(rig):
+    sink, fake = rig()
+    t = run(sink, fake, 0.0, 1.5)
+    assert sink.stats()["errors"] == 0
+    fake.state[1] = odrive.AXIS_STATE_IDLE  # e.g. its own watchdog disarmed it
+    run(sink, fake, t, 0.3)
+    assert "node 1 is in idle, not closed loop" in sink.last_error
+
+
+def test_e_stop_idles_the_nodes_without_a_state_fault(rig):
+    sink, fake = rig()
+    t = run(sink, fake, 0.0, 1.0)
+    sink.latch.trip("test")
+    run(sink, fake, t, 2.0)
+    st = sink.stats()
+    assert st["errors"] == 0 and st["connected"]
+    assert set(fake.state.values()) == {odrive.AXIS_STATE_IDLE}
