@@ -199,6 +199,13 @@ class OutputConfig(Section):
         112, ge=0, lt=65536, description="dynamixel: Profile Velocity address (X series 112; 0.229 rpm units), set "
         "from max_speed at start as a second, on-device speed limit (unset = not written)")
     counts_per_turn: int = Field(4096, gt=0, description="dynamixel: position counts per turn (X series 4096)")
+    status_period_s: float = Field(
+        0.5, ge=0, le=10, description="dynamixel: read every servo's Hardware Error Status this often; a hardware "
+        "error or status_misses silent reads in a row is a device fault (reported, reconnected); 0 = send only")
+    status_timeout_ms: float = Field(10.0, gt=0, le=200, description="dynamixel: wait this long for the replies")
+    status_misses: int = Field(3, ge=1, le=100, description="dynamixel: silent reads in a row that make a fault")
+    hardware_error_address: int = Field(
+        70, ge=0, lt=65536, description="dynamixel: Hardware Error Status address (X series 70)")
     group_time_ms: int | None = Field(None, gt=0, description="ssc32: T of each group move (default: one command period)")
     mit_kp: float = Field(20.0, ge=0, description="cubemars: position gain kp of the MIT command")
     mit_kd: float = Field(1.0, ge=0, description="cubemars: damping kd of the MIT command")

@@ -23,6 +23,8 @@ from outputs_common import channels, make_pose  # noqa: E402
 
 
 def hw_sink(kind="maestro", n=4, **kw):
+    if kind == "dynamixel":  # these tests read the wire back from loop://; status reads: test_outputs_dxl_status
+        kw.setdefault("status_period_s", 0)
     cfg = OutputConfig(kind=kind, port=kw.pop("port", "loop://"), channels=kw.pop("chans", None) or channels(kind, n),
                        **kw)
     return HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))

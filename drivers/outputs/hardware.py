@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import math
 import struct
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -74,6 +75,16 @@ class SerialLink:
         except Exception as e:  # SerialException, OSError, loop:// queue.Full: all mean "port gone/stuck"
             raise DeviceIOError(f"serial port {self.url}: write failed: {e!r}") from e
         self.bytes_sent += len(data)
+
+    def read_available(self) -> bytes:
+        """What the port received so far (never blocks)."""
+        if not self.is_open:
+            raise DeviceIOError(f"serial port {self.url} is not open")
+        try:
+            n = self.serial.in_waiting
+            return self.serial.read(n) if n else b""
+        except Exception as e:
+            raise DeviceIOError(f"serial port {self.url}: read failed: {e!r}") from e
 
     def close(self) -> None:
         s, self.serial = self.serial, None
@@ -278,6 +289,10 @@ class Ssc32Driver(Driver):
 class DynamixelDriver(Driver):
     kind = "dynamixel"
 
+    def __init__(self, cfg, config_dir=None):
+        super().__init__(cfg, config_dir)
+        self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
+
     def _counts(self, commands) -> np.ndarray:
         per_unit = {"deg": 1 / 360.0, "rad": 1 / (2 * math.pi), "turns": 1.0}
         turns = np.array([v * per_unit[c.unit] for v, c in zip(commands, self.channels, strict=True)])
@@ -301,6 +316,47 @@ class DynamixelDriver(Driver):
 
     def safe_off(self):
         self.link.write(dynamixel.sync_torque(self.index.tolist(), False, self.cfg.torque_address))
+
+    def open(self):
+        super().open()
+        self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
+
+    def poll_status(self, now):
+        """Every ``status_period_s``: Sync Read of Hardware Error Status. A servo reporting a hardware
+        error (it has switched its torque off), or silent for ``status_misses`` reads in a row, is a
+        device fault. Waits at most ``status_timeout_ms`` for the replies (a half-duplex bus)."""
+        period = self.cfg.status_period_s
+        if period <= 0 or now < self._next_status:
+            return
+        self._next_status = now + period
+        ids = self.index.tolist()
+        self.link.write(dynamixel.sync_read(self.cfg.hardware_error_address, 1, ids))
+        got: dict[int, tuple[int, bytes]] = {}
+        buf, deadline = b"", time.monotonic() + self.cfg.status_timeout_ms / 1000.0
+        while len(got) < len(ids):
+            buf += self.link.read_available()
+            pkts, buf = dynamixel.split_packets(buf)
+            got.update({i: (p[0], p[1:]) for i, inst, p in pkts if inst == dynamixel.STATUS and i in self._misses
+                        and p})
+            if len(got) >= len(ids) or time.monotonic() > deadline:
+                break
+            time.sleep(0.0002)
+        for i in ids:
+            if i not in got:
+                self._misses[i] += 1
+                if self._misses[i] >= self.cfg.status_misses:
+                    raise DeviceIOError(f"Dynamixel id {i}: no status reply to {self._misses[i]} reads in a row "
+                                        "(id, baud rate, wiring or power)")
+                continue
+            self._misses[i] = 0
+            err, data = got[i]
+            hw = data[0] if data else 0
+            if hw:
+                raise DeviceIOError(f"Dynamixel id {i}: hardware error ({dynamixel.describe_hardware_error(hw)}); "
+                                    "the servo has switched its torque off: reboot it (power or Reboot instruction)")
+            if err & 0x7F:
+                raise DeviceIOError(f"Dynamixel id {i}: status {dynamixel.describe_status_error(err)} on reading "
+                                    f"address {self.cfg.hardware_error_address}")
 
 
 class _CanDriver(Driver):

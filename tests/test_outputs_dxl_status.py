@@ -1,0 +1,185 @@
+"""Dynamixel health: Sync Read of Hardware Error Status every status_period_s.
+
+A fake servo chain on a pseudo-terminal (the driver opens the tty like a U2D2's) parses the
+Protocol 2.0 packets it receives, keeps goal positions and torque per id, and answers Sync Read
+with one status packet per id in order, the way X-series servos do."""
+
+import os
+import select
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.config import OutputConfig
+from mocapd.daemon.sinks import HardwareSink
+from mocapd.drivers.outputs import dynamixel
+from mocapd.drivers.outputs.hardware import make_driver
+from mocapd.drivers.outputs.retarget import Retargeter
+
+sys.path.insert(0, str(Path(__file__).parent))
+from outputs_common import channels, make_pose  # noqa: E402
+
+pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs a pseudo-terminal")
+
+
+class FakeServoBus(threading.Thread):
+    def __init__(self, ids):
+        super().__init__(daemon=True)
+        self.master, slave = os.openpty()
+        self.port = os.ttyname(slave)
+        self._slave = slave
+        self.ids = list(ids)
+        self.hw_error = dict.fromkeys(self.ids, 0)
+        self.torque = dict.fromkeys(self.ids, 0)
+        self.goals = {i: [] for i in self.ids}
+        self.silent: set[int] = set()
+        self.sync_reads = 0
+        self._halt = threading.Event()
+        self.start()
+
+    def run(self):
+        buf = b""
+        while not self._halt.is_set():
+            r, _, _ = select.select([self.master], [], [], 0.02)
+            if not r:
+                continue
+            try:
+                buf += os.read(self.master, 4096)
+            except OSError:
+                return
+            pkts, buf = dynamixel.split_packets(buf)
+            for _, inst, p in pkts:
+                self._handle(inst, p)
+
+    def _handle(self, inst, p):
+        if inst == dynamixel.SYNC_WRITE:
+            addr, n = int.from_bytes(p[:2], "little"), int.from_bytes(p[2:4], "little")
+            for k in range(4, len(p), n + 1):
+                i, data = p[k], p[k + 1:k + 1 + n]
+                if i not in self.torque:
+                    continue
+                if addr == 64:
+                    # a servo in hardware-error state refuses torque on (until rebooted)
+                    self.torque[i] = 0 if self.hw_error[i] else data[0]
+                elif addr == 116:
+                    self.goals[i].append(int.from_bytes(data, "little", signed=True))
+        elif inst == dynamixel.SYNC_READ:
+            self.sync_reads += 1
+            addr, n = int.from_bytes(p[:2], "little"), int.from_bytes(p[2:4], "little")
+            for i in p[4:]:
+                if i in self.hw_error and i not in self.silent:
+                    alert = dynamixel.ALERT if self.hw_error[i] else 0
+                    val = self.hw_error[i] if addr == dynamixel.HARDWARE_ERROR_ADDRESS else 0
+                    os.write(self.master, dynamixel.status(i, alert, bytes([val]) + bytes(n - 1)))
+
+    def overheat(self, i):
+        self.hw_error[i], self.torque[i] = 1 << 2, 0
+
+    def close(self):
+        self._halt.set()
+        self.join(1)
+        os.close(self.master)
+        os.close(self._slave)
+
+
+@pytest.fixture
+def bus():
+    b = FakeServoBus([1, 2, 3])
+    yield b
+    b.close()
+
+
+def sink_on(bus, **kw):
+    cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=1_000_000, channels=channels("dynamixel", 3),
+                       ramp_s=0.1, status_timeout_ms=50.0, **kw)
+    return HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+
+
+def run(sink, t0, seconds, dt=0.01):
+    t = t0
+    while t < t0 + seconds - 1e-9:
+        sink.submit(make_pose(np.full((24, 3), 0.3)))
+        sink._tick(t)
+        t += dt
+        time.sleep(0.0005)  # the fake reads the tty in its own thread
+    return t
+
+
+def wait_for(cond, timeout=2.0):
+    end = time.monotonic() + timeout
+    while not cond() and time.monotonic() < end:
+        time.sleep(0.005)
+    return cond()
+
+
+def test_packets_split_from_a_noisy_stream_and_bad_crc_is_skipped():
+    a, b = dynamixel.status(1, 0, b"\x00"), dynamixel.status(2, 0x80, b"\x04")
+    bad = bytearray(dynamixel.status(3, 0, b"\x00"))
+    bad[-1] ^= 0xFF
+    stream = b"\x00\x12" + a + bytes(bad) + b + dynamixel.status(4, 0, b"\x00")[:6]
+    pkts, rest = dynamixel.split_packets(stream)
+    assert pkts == [(1, dynamixel.STATUS, b"\x00\x00"), (2, dynamixel.STATUS, b"\x80\x04")]
+    assert rest == dynamixel.status(4, 0, b"\x00")[:6]  # an incomplete packet waits for its bytes
+    assert dynamixel.sync_read(70, 1, [1, 2]) == dynamixel.packet(0xFE, 0x82, bytes([70, 0, 1, 0, 1, 2]))
+    # the doc vector's framing (Ping) goes through the same splitter
+    assert dynamixel.split_packets(bytes.fromhex("FF FF FD 00 01 03 00 01 19 4E"))[0] == [(1, 1, b"")]
+    assert dynamixel.describe_hardware_error(0b100100) == "overheating, overload"
+
+
+def test_healthy_servos_are_read_and_commanded(bus):
+    s = sink_on(bus)
+    try:
+        run(s, 0.0, 1.6)
+        assert wait_for(lambda: all(len(g) >= 150 for g in bus.goals.values()))
+        st = s.stats()
+        assert st["connected"] and st["errors"] == 0 and st["commands_sent"] == 160
+        assert bus.sync_reads == 4  # t = 0, 0.5, 1.0, 1.5
+        assert set(bus.torque.values()) == {1}
+    finally:
+        s._shutdown(0.1)
+    assert wait_for(lambda: set(bus.torque.values()) == {0})
+
+
+def test_hardware_error_is_reported_and_retried_until_the_servo_is_rebooted(bus):
+    s = sink_on(bus)
+    try:
+        t = run(s, 0.0, 0.6)
+        bus.overheat(2)
+        t = run(s, t, 0.6)
+        st = s.stats()
+        assert not st["connected"] and st["errors"] >= 1
+        assert "Dynamixel id 2: hardware error (overheating)" in s.last_error
+        t = run(s, t, 2.0)
+        assert s.stats()["errors"] >= 2  # retried, still faulted
+        bus.hw_error[2] = 0  # rebooted by a person
+        t = run(s, t, 4.0)
+        assert s.stats()["connected"]
+        assert wait_for(lambda: bus.torque[2] == 1)  # the reconnect switched its torque on again
+    finally:
+        s._shutdown(0.1)
+
+
+def test_a_silent_servo_is_a_fault_after_status_misses_reads(bus):
+    bus.silent.add(3)
+    s = sink_on(bus, status_misses=3)
+    try:
+        run(s, 0.0, 0.9)  # reads at 0 and 0.5: two misses
+        assert s.stats()["errors"] == 0
+        run(s, 0.9, 0.3)  # the third
+        assert "Dynamixel id 3: no status reply to 3 reads in a row" in s.last_error
+    finally:
+        s._shutdown(0.1)
+
+
+def test_status_reads_off_sends_only(bus):
+    s = sink_on(bus, status_period_s=0)
+    try:
+        run(s, 0.0, 1.0)
+        time.sleep(0.05)
+        assert bus.sync_reads == 0 and s.stats()["errors"] == 0
+    finally:
+        s._shutdown(0.1)
