@@ -53,6 +53,9 @@ NEEDS_MULTIVIEW = [
 
 def add_arguments(p) -> None:
     p.add_argument("--multiview", action="store_true", help="all four views with the shipped calibration")
+    p.add_argument("--views", default=None,
+                   help="comma-separated subset of the views (cam01..cam04), with the shipped calibration; "
+                        "e.g. cam01,cam02,cam03 keeps cam04 out of the realtime path (a held-out view)")
     p.add_argument("--config", "-c", default=None,
                    help="config for model, fitting and filter (default: the shipped one); outputs are the demo's")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
@@ -231,7 +234,9 @@ def render_overlay(video: Path, run, view: str, camera_model, body, out_video: P
 # ------------------------------------------------------------------ main
 def main(args) -> int:
     body = load_config(args.config).fitting.body if args.config else "open"
-    missing = missing_parts(args.multiview, body)
+    views = [v.strip() for v in (getattr(args, "views", None) or "").split(",") if v.strip()]
+    multiview = bool(args.multiview or len(views) > 1)
+    missing = missing_parts(multiview, body)
     if missing:
         print("mocapd demo cannot run the full pipeline yet; these parts are not built:", file=sys.stderr)
         for m in missing:
@@ -255,12 +260,21 @@ def main(args) -> int:
     qca = root / "calibration" / "Calib.qca.txt"
     # the Qualisys world is z up; SMPL and the avatars want y up
     cams_all = to_y_up(import_qca(qca))
-    used = videos if args.multiview else videos[:1]
+    if views:
+        by_name = {v.stem: i for i, v in enumerate(videos)}
+        unknown = [v for v in views if v not in by_name]
+        if unknown:
+            print(f"mocapd demo: unknown view(s) {unknown}; the demo has {sorted(by_name)}", file=sys.stderr)
+            return 2
+        index = [by_name[v] for v in views]
+    else:
+        index = list(range(len(videos))) if args.multiview else [0]
+    used = [videos[i] for i in index]
     cfg = demo_config(used, out, args.config)
     names = [c.name for c in cfg.cameras]
-    ordered = list(cams_all.values())
+    ordered = list(cams_all.values())  # the calibration's cameras in the videos' order
     calib = {n: ordered[i].__class__(n, ordered[i].K, ordered[i].dist, ordered[i].size_wh, ordered[i].R, ordered[i].t)
-             for i, n in enumerate(names)}
+             for i, n in zip(index, names, strict=True)}
     save_calibration(calib, out / "calibration.toml")
     if not args.realtime:
         cfg = cfg.model_copy(update={"cameras": [c.model_copy(update={"realtime": False}) for c in cfg.cameras]})

@@ -183,8 +183,20 @@ def test_losses():
     x = lin.clone().requires_grad_(True)
     with torch.no_grad():
         x[3] += 1.0
-    acceleration_prior(x).backward()
+    acceleration_prior(x, detach_neighbours=True).backward()
     assert x.grad[0].abs().sum() == 0 and x.grad[5].abs().sum() == 0 and x.grad[3].abs().sum() > 0
+    # default: the true gradient of the sum (frames 1..5 are in a term that frame 3 bends; frame 0 is not)
+    x.grad = None
+    acceleration_prior(x).backward()
+    assert x.grad[0].abs().sum() == 0 and x.grad[5].abs().sum() > 0 and x.grad[1].abs().sum() > 0
+    num = torch.zeros_like(x)
+    with torch.no_grad():
+        for i in range(6):
+            for j in range(3):
+                d = torch.zeros_like(x)
+                d[i, j] = 1e-3
+                num[i, j] = (acceleration_prior(x + d) - acceleration_prior(x - d)) / 2e-3
+    assert torch.allclose(x.grad, num, atol=1e-3)
 
 
 def test_background_excludes_a_person_who_stands_still():

@@ -44,9 +44,11 @@ def _identity_camera(cam):
 
 def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_topic: str = "/pose",
                          max_frames: int | None = None, cameras: list[str] | None = None,
-                         match_tol_ms: float = 20.0) -> RefineScene:
+                         match_tol_ms: float = 20.0, stride: int = 1) -> RefineScene:
     """Build the scene of a recording: each realtime pose with the frames of every
     camera within match_tol_ms of it, resized so the longer side is ≤ max_side.
+    stride > 1 keeps every stride-th pose (max_frames counts the kept ones); the
+    acceleration prior then acts on the kept frames, which are still evenly spaced.
 
     Masks: the recording's person masks when perception stored them, else bone
     capsules drawn around the realtime pose's joints (radius 0.15 m), which
@@ -59,6 +61,8 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     poses = [p for p in poses if np.isfinite(p.pose_aa).all() and p.tracking != "lost"]
     if not poses:
         raise RecordingError(f"{path}: no poses on {pose_topic} to refine")
+    if stride > 1:
+        poses = poses[::stride]
     if max_frames and len(poses) > max_frames:
         poses = poses[:max_frames]
     names = [c for c in (cameras or rec.cameras) if rec.frames.get(c)]
@@ -81,7 +85,12 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
             cm = _identity_camera(cm)
         w, h = frames[0].size_wh
         if cm.size_wh != (w, h):
-            cm = scale_camera(cm, 1.0, (w, h))
+            # as the realtime path adapts it (a resolution change scales K; the demo's
+            # 1080 px wide videos of a 1088 px sensor are a crop, K unchanged)
+            try:
+                cm = cm.for_image_size((w, h))
+            except ValueError:
+                cm = scale_camera(cm, 1.0, (w, h))
         if not cams:  # every view is resized to the first view's working size
             s = min(1.0, max_side / max(w, h))
             size = (max(1, round(w * s)), max(1, round(h * s)))

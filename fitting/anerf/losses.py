@@ -19,13 +19,16 @@ def pose_regulariser(rot6d: torch.Tensor, rot6d_init: torch.Tensor, eps: float =
     return torch.clamp(d2 - eps, min=0.0).sum(-1).mean()
 
 
-def acceleration_prior(x: torch.Tensor, detach_neighbours: bool = True) -> torch.Tensor:
+def acceleration_prior(x: torch.Tensor, detach_neighbours: bool = False) -> torch.Tensor:
     """‖x_{k+1} − 2 x_k + x_{k−1}‖² over consecutive frames, mean over frames.
 
-    x: (T, ...) per-frame quantity (6D rotations, joint positions). With
-    ``detach_neighbours`` only the middle frame receives the gradient (as the
-    reference does), so a noisy frame is pulled toward its neighbours rather
-    than the neighbours toward it. Zero when T < 3."""
+    x: (T, ...) per-frame quantity (6D rotations, joint positions). By default
+    the true gradient of this sum reaches every frame. With ``detach_neighbours``
+    only the middle frame of each term receives it: that pseudo-gradient is
+    Laplacian diffusion towards the straight line between the end frames, and
+    under Adam (which rescales even a tiny gradient to a full step) it moved the
+    Pose2Sim demo's poses away from the held-out view by 2 px on its own, where
+    the true gradient left them in place. Zero when T < 3."""
     if x.shape[0] < 3:
         return x.sum() * 0.0
     prev, mid, nxt = x[:-2], x[1:-1], x[2:]
