@@ -46,6 +46,7 @@ from mocapd.fitting.kinematics import (
     Kinematics,
     ShapeState,
     _exp_jr_kernel,
+    _fk_kernel,
     exp_and_right_jacobian,
 )
 from mocapd.fitting.rotations import rotmat_between, rotmat_to_rotvec
@@ -351,6 +352,7 @@ class Kama:
         self._alt_from, self._alt_to = np.array(Wf), np.array(Wt)
         self._alt_diff = self._alt_to - self._alt_from
         self._stages = [(st, np.array(st), self.parents[list(st)]) for st in _STAGES]
+        self._fused_tables()
         # compile (or load from numba's disk cache) every kernel now, not on a live frame:
         # the rest keypoints with bent elbows/knees pass through all of them
         th = np.zeros((N_JOINTS, 3))
@@ -362,7 +364,8 @@ class Kama:
         key = b"" if betas is None else np.asarray(betas, np.float64).tobytes()
         if self._shape_cache is None or self._shape_cache[0] != key:
             sh = self.kin.shape(betas)
-            self._shape_cache = (key, sh, self.kin.rest_keypoints(sh))
+            sh = ShapeState(sh.betas, sh.J, carray(sh.o), carray(sh.q))
+            self._shape_cache = (key, sh, carray(self.kin.rest_keypoints(sh)))
         return self._shape_cache[1], self._shape_cache[2]
 
     # ------------------------------------------------------------------ rules
@@ -421,7 +424,55 @@ class Kama:
             cl[i] = 1e-3  # usable by the one-child rules only
         return X, cl
 
+    def _fused_tables(self) -> None:
+        """The correspondence tables as arrays for :func:`_kama_kernel`."""
+        nk, P = self._kab_idx.shape
+        fill = -np.ones((nk, P), dtype=np.int64)
+        for r, j in enumerate(self._kab_joints):
+            pts = FILL.get(int(j), ())
+            fill[r, : len(pts)] = pts
+        oc, stg, ptr, pts, rows, hin, hax = [], [], [0], [], [], [], []
+        for si, stage in enumerate(_STAGES):
+            for j in stage:
+                if j not in self._alts:
+                    continue
+                oc.append(j)
+                stg.append(si)
+                for p_, row in self._alts[j]:
+                    pts.append(list(p_) + [-1] * (4 - len(p_)))
+                    rows.append(row)
+                ptr.append(len(rows))
+                h = HINGE.get(j)
+                hin.append((h[0], h[1]) if h else (-1, -1))
+                hax.append(h[2] if h else (0.0, 0.0, 0.0))
+        stage_kab = -np.ones((len(_STAGES), len(KABSCH)), dtype=np.int64)
+        for si, stage in enumerate(_STAGES):
+            kj = [j for j in stage if j in self._kab_row]
+            stage_kab[si, : len(kj)] = kj
+        k = self.kin
+        self._fk_tabs = (k.parents, k._perm, k.j_idx, k.kp_idx, k.c, k._p_pose2, k.dO, k.dq)
+        self._ktabs = (
+            self._kab_joints, self._kab_idx, carray(self._kab_mask), fill,
+            np.array(oc, dtype=np.int64), np.array(stg, dtype=np.int64),
+            np.array(ptr, dtype=np.int64), np.array(pts, dtype=np.int64),
+            carray(self._alt_diff[rows]), np.array(hin, dtype=np.int64),
+            np.array(hax, dtype=np.float64), stage_kab, np.array(SPLIT, dtype=np.int64),
+            float(_HINGE_SIN[0]), float(_HINGE_SIN[1]),
+        )  # fmt: skip
+
     def __call__(self, kp3d, conf, betas=None, min_conf: float = 0.0) -> KamaResult:
+        """KAMA on keypoints (26, 3) with confidences (26,): one compiled call
+        (:func:`_kama_kernel`, the same rules as :meth:`call_reference`)."""
+        X, c = _sanitize_kernel(carray(np.reshape(kp3d, (N_KP, 3))),
+                                carray(np.reshape(conf, (N_KP,))), float(min_conf))  # fmt: skip
+        sh, Xbar = self._shape(betas)
+        aa, s, t, kp, det = _kama_kernel(X, c, Xbar, sh.o, sh.q, self._fk_tabs, *self._ktabs,
+                                         self.hinge_twist)  # fmt: skip
+        return KamaResult(aa, float(s), t, kp, det)
+
+    def call_reference(self, kp3d, conf, betas=None, min_conf: float = 0.0) -> KamaResult:
+        """KAMA in numpy and small kernels (the reference the tests compare the fused
+        :meth:`__call__` with)."""
         X, c = sanitize(kp3d, conf, min_conf)
         sh, Xbar = self._shape(betas)
         cl = c.tolist()
@@ -623,3 +674,260 @@ def kama(body, kp3d, conf, betas=None) -> tuple[np.ndarray, float, np.ndarray]:
         k = _CACHE[body] = Kama(body)
     r = k(kp3d, conf, betas)
     return r.pose_aa, r.scale, r.trans
+
+
+# --- fused KAMA (one compiled call per frame) ------------------------------------
+@njit
+def _swing_one(a, b):
+    """swing_between for one pair of vectors, fallback included: -> (R (3, 3), aa (3,))."""
+    R, aa, bad = _swing_kernel(a.reshape(1, 3), b.reshape(1, 3))
+    if bad[0]:
+        na = np.sqrt(a[0] ** 2 + a[1] ** 2 + a[2] ** 2)
+        nb = np.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+        v = np.zeros(3)
+        if na >= 1e-300 and nb >= 1e-300:
+            au = a / na
+            bu = b / nb
+            cr = np.array([au[1] * bu[2] - au[2] * bu[1], au[2] * bu[0] - au[0] * bu[2],
+                           au[0] * bu[1] - au[1] * bu[0]])  # fmt: skip
+            s = np.sqrt(cr[0] ** 2 + cr[1] ** 2 + cr[2] ** 2)
+            d = au[0] * bu[0] + au[1] * bu[1] + au[2] * bu[2]
+            ang = np.arctan2(s, d)
+            if s < 1e-12 and d < 0:  # antiparallel: pi about an axis perpendicular to a
+                hx = 1.0 if abs(au[0]) < 0.9 else 0.0
+                hy = 1.0 - hx
+                p = np.array([-au[2] * hy, au[2] * hx, au[0] * hy - au[1] * hx])
+                pn = max(np.sqrt(p[0] ** 2 + p[1] ** 2 + p[2] ** 2), 1e-300)
+                v = p * (np.pi / pn)
+            elif s >= 1e-300:
+                v = cr * (ang / s)
+        aa[0] = v
+        R[0] = _exp_jr_kernel(v.reshape(1, 3), False)[0][0]
+    return R[0], aa[0]
+
+
+@njit
+def _log_one(R):
+    """log_rotmat for one matrix, the near-pi case included (axis from the largest diagonal
+    of (R + I) / 2, signs from the symmetric part)."""
+    out, near = _log_kernel(R.reshape(1, 3, 3))
+    if not near[0]:
+        return out[0]
+    cs = min(max(0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0), -1.0), 1.0)
+    sv = 0.5 * np.sqrt(
+        (R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2
+    )
+    ang = np.arctan2(sv, cs)
+    B = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            B[r, c] = 0.5 * (R[r, c] + R[c, r])
+    # (R + R^T)/2 = cos I + (1 - cos) n n^T
+    k = 0
+    for i in range(1, 3):
+        if R[i, i] > R[k, k]:
+            k = i
+    n = np.empty(3)
+    den = 1.0 - cs
+    nk = np.sqrt(max((B[k, k] - cs) / den, 0.0))
+    for i in range(3):
+        n[i] = nk if i == k else (B[k, i] / den) / nk
+    nn = np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
+    v0 = R[2, 1] - R[1, 2]
+    v1 = R[0, 2] - R[2, 0]
+    v2 = R[1, 0] - R[0, 1]
+    if n[0] * v0 + n[1] * v1 + n[2] * v2 < 0:
+        nn = -nn
+    return n * (ang / nn)
+
+
+@njit
+def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_joint, oc_stage,
+                 alt_ptr, alt_pts, alt_diff, hinge, hinge_axis, stage_kab, split, s_lo, s_hi,
+                 use_hinge):  # fmt: skip
+    """Kama.__call__ (the reference) in one compiled call, on sanitised X, c (26,) and the rest
+    keypoints Xbar of the shape; o, q the shape's bone / pair offsets; fk the forward
+    kinematics tables (parents, order, j_idx, kp_idx, c, p_pose, dO, dq). Tables: Kabsch rows
+    (joint, keypoints, weights), their FILL keypoints (-1 padded), one-child joints with their
+    stage and alternatives (keypoints for the presence test, -1 padded; averaging weights
+    alt_diff), hinge (mid, end keypoint, -1 = none) and axis per one-child joint, the Kabsch
+    joint of each stage (-1 = none) after the root. -> (aa, s, t, kp model, determined)."""
+    parents, order, j_idx, kp_idx, cpair, p_pose, dO, dq = fk
+    nk = kab_joint.shape[0]
+    Rk = np.empty((nk, 3, 3))
+    okk = np.zeros(nk, dtype=np.bool_)
+    P = kab_idx.shape[1]
+    a_ = np.empty((1, P, 3))
+    b_ = np.empty((1, P, 3))
+    w_ = np.empty((1, P))
+    for r in range(nk):
+        for i in range(P):
+            kk = kab_idx[r, i]
+            w_[0, i] = kab_w[r, i] * c[kk]
+            a_[0, i] = Xbar[kk]
+            b_[0, i] = X[kk]
+        R1, rank = _kabsch_kernel(a_, b_, w_)
+        Rk[r] = R1[0]
+        okk[r] = rank[0] >= 2
+        if not okk[r]:  # one vector: first -> farthest confident point
+            first = -1
+            best = -1
+            bd = -1.0
+            for i in range(P):
+                if w_[0, i] > 0:
+                    kk = kab_idx[r, i]
+                    if first < 0:
+                        first = kk
+                    else:
+                        d = ((X[kk] - X[first]) ** 2).sum()
+                        if d > bd:
+                            bd = d
+                            best = kk
+            if best >= 0:
+                Rk[r] = _swing_one(Xbar[best] - Xbar[first], X[best] - X[first])[0]
+                okk[r] = True
+    # FILL: missing keypoints of a rigid set predicted from its Kabsch fit
+    Xf = X.copy()
+    cl = c.copy()
+    for r in range(nk):
+        if not okk[r]:
+            continue
+        ws = 0.0
+        mu = np.zeros(3)
+        mub = np.zeros(3)
+        for i in range(P):
+            kk = kab_idx[r, i]
+            w = kab_w[r, i] * c[kk]
+            ws += w
+            mu += w * X[kk]
+            mub += w * Xbar[kk]
+        for i in range(fill_idx.shape[1]):
+            kk = fill_idx[r, i]
+            if kk < 0 or c[kk] > 0:
+                continue
+            Xf[kk] = mu / ws + Rk[r] @ (Xbar[kk] - mub / ws)
+            cl[kk] = 1e-3
+    G = np.empty((24, 3, 3))
+    aa = np.zeros((24, 3))
+    det = np.zeros(24, dtype=np.bool_)
+    ok0 = okk[0]
+    r_t = -1
+    for r in range(nk):
+        if kab_joint[r] == split[split.shape[0] - 1]:
+            r_t = r
+    okt = okk[r_t]
+    if ok0:
+        G[0] = Rk[0]
+    elif okt:
+        G[0] = Rk[r_t]
+    else:
+        G[0] = np.eye(3)
+    det[0] = ok0 or okt
+    Ls = np.eye(3)
+    rel = np.zeros(3)
+    if okt and ok0:
+        rel = _log_one(G[0].T @ Rk[r_t]) / split.shape[0]
+        Ls = _exp_jr_kernel(rel.reshape(1, 3), False)[0][0]
+        for j in split:
+            det[j] = True
+    for j in split:
+        aa[j] = rel
+        G[j] = G[parents[j]] @ Ls
+    kab_local = np.zeros(24, dtype=np.bool_)
+    for st in range(stage_kab.shape[0]):
+        for n in range(oc_joint.shape[0]):
+            if oc_stage[n] == st:
+                G[oc_joint[n]] = G[parents[oc_joint[n]]]
+        for n in range(oc_joint.shape[0]):
+            if oc_stage[n] != st:
+                continue
+            j = oc_joint[n]
+            row = -1
+            for al in range(alt_ptr[n], alt_ptr[n + 1]):
+                allp = True
+                for i in range(alt_pts.shape[1]):
+                    kk = alt_pts[al, i]
+                    if kk >= 0 and not cl[kk] > 0:
+                        allp = False
+                if allp:
+                    row = al
+                    break
+            if row < 0:
+                continue
+            d_obs = alt_diff[row] @ Xf
+            d_rest = alt_diff[row] @ Xbar
+            good = (d_obs**2).sum() > 1e-12
+            Gp = G[parents[j]].copy()
+            if good:
+                t_loc = Gp.T @ d_obs
+                L, av = _swing_one(d_rest, t_loc)
+                mid, end = hinge[n, 0], hinge[n, 1]
+                if use_hinge and mid >= 0 and c[mid] > 0 and c[end] > 0:
+                    Lt, at, near, on = _hinge_apply(
+                        d_rest.reshape(1, 3), Gp.reshape(1, 3, 3), L.reshape(1, 3, 3),
+                        (X[end] - X[mid]).reshape(1, 3), (Xbar[end] - Xbar[mid]).reshape(1, 3),
+                        hinge_axis[n].reshape(1, 3), s_lo, s_hi,
+                    )  # fmt: skip
+                    if on:
+                        L = Lt[0]
+                        av = _log_one(L) if near[0] else at[0]
+            else:
+                L = np.eye(3)
+                av = np.zeros(3)
+            G[j] = Gp @ L
+            aa[j] = av
+            det[j] = good
+        for jk in range(stage_kab.shape[1]):
+            j = stage_kab[st, jk]
+            if j < 0:
+                continue
+            for r in range(nk):
+                if kab_joint[r] == j:
+                    G[j] = Rk[r] if okk[r] else G[parents[j]]
+                    det[j] = okk[r]
+                    kab_local[j] = okk[r]
+    aa[0] = _log_one(G[0])
+    for j in range(1, 24):
+        if kab_local[j]:
+            aa[j] = _log_one(G[parents[j]].T @ G[j])
+    # Procrustes scale and translation on the articulated model's keypoints
+    kp = _fk_kernel(aa, o, q, parents, order, j_idx, kp_idx, cpair, p_pose, dO, dq, 26, False,
+                    False)[3]  # fmt: skip
+    ws = c.sum()
+    s = 1.0
+    t = np.zeros(3)
+    if ws > 0:
+        mu_m = (c @ kp) / ws
+        mu_o = (c @ X) / ws
+        if (c > 0).sum() < 2:
+            t = mu_o - mu_m
+        else:
+            num = 0.0
+            den = 0.0
+            for k in range(26):
+                for r in range(3):
+                    dm = kp[k, r] - mu_m[r]
+                    den += c[k] * dm * dm
+                    num += c[k] * dm * (X[k, r] - mu_o[r])
+            s = num / den if den > 1e-18 else 1.0
+            if not np.isfinite(s) or s <= 1e-6:
+                s = 1.0
+            t = mu_o - s * mu_m
+    return aa, s, t, s * kp + t, det
+
+
+@njit
+def _sanitize_kernel(x, c, min_conf):
+    """sanitize() on C-contiguous (26, 3), (26,) copies."""
+    X = x.copy()
+    C = c.copy()
+    for k in range(X.shape[0]):
+        ok = np.isfinite(C[k]) and C[k] > min_conf
+        for r in range(3):
+            ok = ok and np.isfinite(X[k, r])
+        if ok:
+            C[k] = min(max(C[k], 0.0), 1.0)
+        else:
+            C[k] = 0.0
+            X[k] = 0.0
+    return X, C

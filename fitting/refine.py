@@ -24,8 +24,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mocapd.fitting import _fused
 from mocapd.fitting._jit import carray, njit
-from mocapd.fitting.kinematics import Kinematics
+from mocapd.fitting.kinematics import FKState, Kinematics
 from mocapd.fitting.prior import PosePrior
 from mocapd.fitting.types import N_JOINTS, N_KP
 
@@ -244,6 +245,9 @@ class Refiner:
         self.free = np.nonzero(free)[0]
         self._any_frozen = not bool(free.all())
         self._free_mask = free
+        self._tabs = _fused.build_tables(self.kin, self.prior, self.fit_shape, self.free)
+        self._no_views = (np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3)),
+                          np.zeros((0, N_KP, 2)), np.zeros((0, N_KP)))  # fmt: skip
         _dposv(np.eye(2), np.ones(2))  # LAPACK's first call initialises it (~0.1 s): not on a frame
         self._warm_up()
 
@@ -255,7 +259,13 @@ class Refiner:
         for kw in ({}, {"hess": False}, {"jac": False}):
             self.evaluate(x, fd, **kw)
         self.prior.limit_terms(np.full((N_JOINTS, 3), 0.1), jac=False)
+        st = self.unpack(x)
+        self.solve_lm(st, fd, iters=1)
+        self.solve_adam(st, fd, iters=1)
+        fd.theta_prev = st.theta
+        self.solve_lm(st, fd, iters=1)
         self._last_fk = self._last_eval = None
+        self.last_fk = None
 
     # ------------------------------------------------------------- packing
     def pack(self, s: FitState) -> np.ndarray:
@@ -412,9 +422,67 @@ class Refiner:
         return cost, 2.0 * g
 
     # -------------------------------------------------------------- solvers
+    def _fused_args(self, fd: FrameData, betas_fixed):
+        """The fused kernels' frame arguments (``_fused._evaluate``'s ``fr``): views stacked
+        (cached on the FrameData), L3D weights of the selected keypoints, temporal term."""
+        sel, wq3s, _ = self._prep(fd)
+        c = getattr(fd, "_fused_cache", None)
+        views = fd.views if self.w_2d > 0 else ()
+        if c is None or c[0] is not views:
+            wq3 = np.zeros(N_KP)
+            wq3[sel] = wq3s
+            if views:
+                xc, vk = self._views(fd, views)
+                used = np.zeros(N_KP)
+                used[sel] = 1.0
+                vk = vk[:4] + (carray(vk[4] * used),)  # L2D only where the keypoint is used
+            else:
+                xc, vk = carray(fd.x), self._no_views
+            c = (views, xc, wq3, vk)
+            fd._fused_cache = c
+        _, xc, wq3, vk = c
+        temporal = fd.theta_prev is not None and self.w_temporal > 0
+        th_prev = carray(fd.theta_prev).ravel() if temporal else np.zeros(_NT)
+        bfix = np.zeros(self.nb) if betas_fixed is None else betas_fixed
+        fx, fv = _fused.pack_frame(xc, wq3, self.w_3d > 0 and sel.size > 0, vk, self.w_2d,
+                                   self.w_pose, self.w_shape, self.w_temporal, th_prev, temporal,
+                                   bfix)  # fmt: skip
+        return (*self._tabs, fx, fv)
+
     def solve_lm(self, init: FitState, fd: FrameData, iters: int = 5, lam: float = 1e-2,
                  max_step: float = 0.3, tol: float = 0.0):  # fmt: skip
         """Levenberg-Marquardt from ``init``; returns (FitState, RefineInfo).
+
+        :meth:`solve_lm_reference`'s algorithm as one compiled call
+        (:func:`mocapd.fitting._fused.lm_solve`); ``last_fk`` holds the returned state's
+        model-space keypoints and joints (``R``/``G`` not kept)."""
+        x0 = self.pack(init)
+        bf = init.betas
+        x, c0, cost, acc, kp, gj = _fused.lm_solve(x0, *self._fused_args(fd, bf), int(iters),
+                                                   float(lam), float(max_step), float(tol))  # fmt: skip
+        self.last_fk = FKState(None, None, gj, kp)
+        return self.unpack(x, bf), RefineInfo(iters, c0, cost, acc)
+
+    def solve_adam(self, init: FitState, fd: FrameData, iters: int = 100, lr: float = 0.02,
+                   betas1: float = 0.9, betas2: float = 0.999):  # fmt: skip
+        """Adam from ``init`` (:meth:`solve_adam_reference`'s algorithm as one compiled call,
+        :func:`mocapd.fitting._fused.adam_solve`, gradient-only evaluations); returns
+        (FitState, RefineInfo)."""
+        x0 = self.pack(init)
+        bf = init.betas
+        lrv = np.full(self.n_params, float(lr))
+        lrv[self._i_s] = lr * 0.1
+        lrv[self._sl_t] = lr * 0.25
+        x, c0, cost, kp, gj = _fused.adam_solve(x0, *self._fused_args(fd, bf), int(iters), lrv,
+                                                float(betas1), float(betas2),
+                                                self._free_mask.astype(np.float64))  # fmt: skip
+        self.last_fk = FKState(None, None, gj, kp)
+        return self.unpack(x, bf), RefineInfo(iters, c0, cost, iters)
+
+    def solve_lm_reference(self, init: FitState, fd: FrameData, iters: int = 5, lam: float = 1e-2,
+                           max_step: float = 0.3, tol: float = 0.0):  # fmt: skip
+        """Levenberg-Marquardt from ``init``; returns (FitState, RefineInfo). The Python loop
+        over compiled pieces that :meth:`solve_lm` fuses (the tests' reference).
 
         Marquardt damping (``lam`` x diag), /3 on success, x8 on failure; no joint
         turns by more than ``max_step`` rad in one step (fewer rejected first steps
@@ -508,10 +576,11 @@ class Refiner:
         st2 = self._lm_step(Hc, gc, lam, max_step)
         return step if st2 is None else st2
 
-    def solve_adam(self, init: FitState, fd: FrameData, iters: int = 100, lr: float = 0.02,
-                   betas1: float = 0.9, betas2: float = 0.999):  # fmt: skip
+    def solve_adam_reference(self, init: FitState, fd: FrameData, iters: int = 100,
+                             lr: float = 0.02, betas1: float = 0.9, betas2: float = 0.999):  # fmt: skip
         """Adam from ``init`` on the same loss (per-group step sizes: pose/shape ``lr``,
-        scale ``lr/10``, translation ``lr/4`` metres); returns (FitState, RefineInfo)."""
+        scale ``lr/10``, translation ``lr/4`` metres); returns (FitState, RefineInfo). The
+        Python loop that :meth:`solve_adam` fuses (the tests' reference)."""
         x = self.pack(init)
         bf = init.betas
         lrv = np.full(self.n_params, lr)

@@ -1,0 +1,710 @@
+"""Fused solvers: a whole Levenberg-Marquardt or Adam solve of the refinement in one compiled call.
+
+The reference path (:meth:`Refiner.solve_lm_reference`, :meth:`Refiner.solve_adam_reference`)
+is a Python loop over compiled pieces (forward kinematics, prior, normal equations, LAPACK);
+each piece is fast, but a solve makes ~20 such calls with array arguments (a few µs each)
+and builds the dense 78 x 86 data Jacobian. Here everything one solve needs runs inside one
+``njit`` call (:func:`lm_solve`, :func:`adam_solve`), on the same residuals and weights:
+
+- forward kinematics as in ``kinematics._fk_kernel``; the pose Jacobian kept compact, one
+  3x3 block per (keypoint, ancestor joint) combination (``-[L_ka]x G_a Jr_a``);
+- the data terms folded per keypoint: L3D and every L2D view share that keypoint's
+  Jacobian ``J_k`` (3 x n_k, only the ~30-40 columns it depends on: its ancestors' poses,
+  betas, scale, translation), so ``H += J_k^T W_k J_k`` with ``W_k = w3 c_k I + sum_v
+  M_v^T M_v`` (``M_v`` the weighted 2x3 projection derivative) and ``g += J_k^T e_k``:
+  J^T J from the nonzero columns only, no row-by-row dense product;
+- first-order solves (Adam) need only ``g = J^T r``: the pose part by levers
+  (``g_a = s (G_a Jr_a)^T sum_k L_ka x e_k``) and the shape part in reverse mode (subtree
+  sums, no shape Jacobian), no H at all (:func:`_evaluate` with ``mode`` 1);
+- the joint-limit prior (``prior._limit_kernel``), shape prior and temporal term as in
+  :meth:`Refiner.evaluate`; a hand-written Cholesky for the damped system;
+- the accept/reject loop of :meth:`Refiner.solve_lm_reference` (Marquardt damping, per-joint
+  step cap, limit correction, early stop), with one saving: a candidate step is first
+  evaluated for its cost alone; its Jacobian and H are formed only once it is accepted
+  and another iteration follows.
+
+Tests compare both solvers with the reference ones and :func:`evaluate` with
+:meth:`Refiner.evaluate` and finite differences (tests/test_fitting_fused.py).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from mocapd.fitting._jit import njit
+from mocapd.fitting.kinematics import _exp_jr_kernel
+from mocapd.fitting.prior import _limit_kernel
+
+__all__ = ["build_tables", "evaluate", "lm_solve", "adam_solve"]
+
+_NT = 72
+
+
+_HDR = 8  # int table header: n_pairs, nb, n_combos, n_pc, n_free, posedirs rows, cols, fit_shape
+
+
+def build_tables(kin, prior, fit_shape: bool, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Static arrays of one Refiner (body model tables, prior tables, free columns) packed
+    into one int64 and one float64 array (numba's dispatch is cheap for a few flat arrays,
+    ~1 us per tuple argument): -> (ti, tf), unpacked in the kernels by :func:`_tables`."""
+    n_pairs = kin.c.size
+    # (pair -> its (keypoint, ancestor) combinations) CSR, and (keypoint -> combos) CSR
+    ka = {
+        (int(k), int(a)): i for i, (k, a) in enumerate(zip(kin.combo_k, kin.combo_a, strict=True))
+    }
+    pc_ptr = np.zeros(n_pairs + 1, dtype=np.int64)
+    pc_cb = []
+    par = kin.parents
+    for n in range(n_pairs):
+        k, a = int(kin.kp_idx[n]), int(kin.j_idx[n])
+        while a >= 0:
+            pc_cb.append(ka[(k, a)])
+            a = int(par[a])
+        pc_ptr[n + 1] = len(pc_cb)
+    kc_ptr = np.zeros(27, dtype=np.int64)
+    kc_cb = []
+    for k in range(26):
+        cbs = sorted((i for (kk, _a), i in ka.items() if kk == k), key=lambda i: kin.combo_a[i])
+        kc_cb.extend(cbs)
+        kc_ptr[k + 1] = len(kc_cb)
+    n3 = 24 * 3
+    base, lin = kin._shape_base, kin._shape_lin
+    pp = kin._p_pose2
+    free = np.asarray(free, dtype=np.int64)
+    hdr = [n_pairs, kin.n_betas, kin.combo_a.size, len(pc_cb), free.size, pp.shape[0],
+           pp.shape[1], int(bool(fit_shape))]  # fmt: skip
+    ti = np.concatenate([
+        np.array(hdr), kin.parents, kin._perm, kin.j_idx, kin.kp_idx, pc_ptr, np.array(pc_cb),
+        kin.combo_a, kc_ptr, np.array(kc_cb), prior._perm_rows.ravel(), free,
+    ]).astype(np.int64)  # fmt: skip
+    tf = np.concatenate([
+        kin.c, pp.ravel(), kin.dO.ravel(), kin.dq.ravel(), base[n3 : 2 * n3], lin[n3 : 2 * n3].ravel(),
+        base[2 * n3 :], lin[2 * n3 :].ravel(), prior._lo_t, prior._hi_t, prior._Ap.ravel(),
+        prior._An.ravel(), [prior.w_limit, prior.w_rest],
+    ]).astype(np.float64)  # fmt: skip
+    return ti, tf
+
+
+@njit
+def _tables(ti, tf):
+    """(ti, tf) -> the tables as views: (parents, order, j_idx, kp_idx, c, p_pose, dO, dq,
+    o_base, o_lin, q_base, q_lin, pc_ptr, pc_cb, combo_a, kc_ptr, kc_cb, perm, lo_t, hi_t, Ap,
+    An, w_limit, w_rest, fit_shape, free)."""
+    N, nb, nka, npc, nfree, ppr, ppc = ti[0], ti[1], ti[2], ti[3], ti[4], ti[5], ti[6]
+    fit_shape = ti[7] != 0
+    o = _HDR
+    parents = ti[o : o + 24]
+    o += 24
+    order = ti[o : o + 24]
+    o += 24
+    j_idx = ti[o : o + N]
+    o += N
+    kp_idx = ti[o : o + N]
+    o += N
+    pc_ptr = ti[o : o + N + 1]
+    o += N + 1
+    pc_cb = ti[o : o + npc]
+    o += npc
+    combo_a = ti[o : o + nka]
+    o += nka
+    kc_ptr = ti[o : o + 27]
+    o += 27
+    kc_cb = ti[o : o + nka]
+    o += nka
+    perm = ti[o : o + 69].reshape(23, 3)
+    o += 69
+    free = ti[o : o + nfree]
+    f = 0
+    c = tf[f : f + N]
+    f += N
+    p_pose = tf[f : f + ppr * ppc].reshape(ppr, ppc)
+    f += ppr * ppc
+    dO = tf[f : f + 72 * nb].reshape(24, 3, nb)
+    f += 72 * nb
+    dq = tf[f : f + 3 * N * nb].reshape(N, 3, nb)
+    f += 3 * N * nb
+    o_base = tf[f : f + 72]
+    f += 72
+    o_lin = tf[f : f + 72 * nb].reshape(72, nb)
+    f += 72 * nb
+    q_base = tf[f : f + 3 * N]
+    f += 3 * N
+    q_lin = tf[f : f + 3 * N * nb].reshape(3 * N, nb)
+    f += 3 * N * nb
+    lo_t = tf[f : f + 23]
+    f += 23
+    hi_t = tf[f : f + 23]
+    f += 23
+    Ap = tf[f : f + 46].reshape(2, 23)
+    f += 46
+    An = tf[f : f + 46].reshape(2, 23)
+    f += 46
+    return (parents, order, j_idx, kp_idx, c, p_pose, dO, dq, o_base, o_lin, q_base, q_lin,
+            pc_ptr, pc_cb, combo_a, kc_ptr, kc_cb, perm, lo_t, hi_t, Ap, An, tf[f], tf[f + 1],
+            fit_shape, free)  # fmt: skip
+
+
+_VIEW = 9 + 9 + 3 + 52 + 26  # one view in the packed view array: K, R, t, uv (26, 2), conf (26,)
+
+
+def pack_frame(X, wq3, has3, views, w_2d, w_pose, w_shape, w_temp, th_prev, temporal, bfix):
+    """A frame's data as two float64 arrays (fx, fv) for the kernels (:func:`_frame`):
+    X (26, 3), wq3 (26,) sqrt L3D weights (0 = unused), views = (Ks, Rs, ts, uvs, vconf)
+    stacked, th_prev (72,), bfix (B,) the fixed betas (when the shape is not fitted)."""
+    fx = np.concatenate([np.ravel(X), wq3, np.ravel(th_prev), np.ravel(bfix),
+                         [float(has3), float(temporal), w_2d, w_pose, w_shape, w_temp]])  # fmt: skip
+    Ks, Rs, ts, uvs, vconf = views
+    nv = Ks.shape[0]
+    fv = np.concatenate([Ks.reshape(nv, 9), Rs.reshape(nv, 9), ts.reshape(nv, 3),
+                         uvs.reshape(nv, 52), vconf.reshape(nv, 26)], axis=1).ravel()  # fmt: skip
+    return fx.astype(np.float64), np.ascontiguousarray(fv, dtype=np.float64)
+
+
+@njit
+def _frame(ti, tf, fx, fv):
+    """(ti, tf, fx, fv) -> _evaluate's ``fr`` tuple (views into the arrays)."""
+    nb = ti[1]
+    X = fx[:78].reshape(26, 3)
+    wq3 = fx[78:104]
+    th_prev = fx[104:176]
+    bfix = fx[176 : 176 + nb]
+    o = 176 + nb
+    has3 = fx[o] != 0.0
+    temporal = fx[o + 1] != 0.0
+    nv = fv.shape[0] // _VIEW
+    V = fv.reshape(nv, _VIEW)
+    Ks = np.ascontiguousarray(V[:, 0:9]).reshape(nv, 3, 3)
+    Rs = np.ascontiguousarray(V[:, 9:18]).reshape(nv, 3, 3)
+    ts = np.ascontiguousarray(V[:, 18:21])
+    uvs = np.ascontiguousarray(V[:, 21:73]).reshape(nv, 26, 2)
+    vconf = np.ascontiguousarray(V[:, 73:99])
+    return (_tables(ti, tf), bfix, X, wq3, has3, Ks, Rs, ts, uvs, vconf, fx[o + 2], fx[o + 3],
+            fx[o + 4], fx[o + 5], th_prev, temporal)  # fmt: skip
+
+
+@njit
+def _rest(b, o_base, o_lin, q_base, q_lin):
+    """Bone offsets o (24, 3) and pair offsets q (N, 3) for betas b."""
+    o = (o_base + o_lin @ b).reshape(24, 3)
+    q = (q_base + q_lin @ b).reshape(-1, 3)
+    return o, q
+
+
+@njit
+def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
+    """Cost of the refinement at x; mode 0: cost only, 1: + g = J^T r (H untouched),
+    2: + H = J^T J (damping-free normal equations, all terms). ``fr`` = (tabs, bfix, X, wq3,
+    has3, Ks, Rs, ts, uvs, vconf, w_2d, w_pose, w_shape, w_temp, th_prev, temporal): the
+    Refiner's tables and the frame's data. kp_out (26, 3), gj_out (24, 3): model-space
+    keypoints and joints at x. -> (cost, prior active (23,) bool)."""
+    (tabs, bfix, X, wq3, has3, Ks, Rs, ts, uvs, vconf, w_2d, w_pose, w_shape, w_temp, th_prev,
+     temporal) = fr  # fmt: skip
+    (parents, order, j_idx, kp_idx, c, p_pose, dO, dq, o_base, o_lin, q_base, q_lin, pc_ptr,
+     pc_cb, combo_a, kc_ptr, kc_cb, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, fit_shape,
+     free) = tabs  # fmt: skip
+    nb = dO.shape[2]
+    nbf = nb if fit_shape else 0
+    i_s = _NT + nbf
+    n_params = i_s + 4
+    theta = x[:_NT].copy().reshape(24, 3)
+    if fit_shape:
+        b = x[_NT : _NT + nb].copy()
+    else:
+        b = bfix
+    o, q = _rest(b, o_base, o_lin, q_base, q_lin)
+    s = x[i_s]
+    t = x[i_s + 1 : i_s + 4]
+    jac = mode > 0
+    R, Mw = _exp_jr_kernel(theta, jac)
+    G = np.empty((24, 3, 3))
+    gj = gj_out
+    for jj in range(24):
+        j = order[jj]
+        p = parents[j]
+        if p < 0:
+            G[j] = R[j]
+            for r in range(3):
+                gj[j, r] = o[j, r]
+        else:
+            for r in range(3):
+                for cc in range(3):
+                    G[j, r, cc] = (
+                        G[p, r, 0] * R[j, 0, cc]
+                        + G[p, r, 1] * R[j, 1, cc]
+                        + G[p, r, 2] * R[j, 2, cc]
+                    )
+                gj[j, r] = (
+                    gj[p, r] + G[p, r, 0] * o[j, 0] + G[p, r, 1] * o[j, 1] + G[p, r, 2] * o[j, 2]
+                )
+    npair = j_idx.shape[0]
+    if p_pose.shape[0] > 0:
+        pf = np.empty(23 * 9)
+        for j in range(1, 24):
+            for r in range(3):
+                for cc in range(3):
+                    pf[(j - 1) * 9 + 3 * r + cc] = R[j, r, cc] - (1.0 if r == cc else 0.0)
+        q = q + (p_pose @ pf).reshape(npair, 3)
+    term = np.empty((npair, 3))
+    kp = kp_out
+    kp[:] = 0.0
+    for n in range(npair):
+        i = j_idx[n]
+        for r in range(3):
+            term[n, r] = (
+                G[i, r, 0] * q[n, 0] + G[i, r, 1] * q[n, 1] + G[i, r, 2] * q[n, 2] + c[n] * gj[i, r]
+            )
+            kp[kp_idx[n], r] += term[n, r]
+    # data terms per keypoint: cost, W_k (3x3), e_k (3) = J-space residual weights
+    W = np.zeros((26, 3, 3))
+    e = np.zeros((26, 3))
+    used = np.zeros(26, dtype=np.bool_)
+    cost = 0.0
+    P = np.empty(3)
+    hh = np.empty(3)
+    M = np.empty((2, 3))
+    nv = Ks.shape[0]
+    for k in range(26):
+        for a in range(3):
+            P[a] = s * kp[k, a] + t[a]
+        if has3 and wq3[k] > 0:
+            w2 = wq3[k] * wq3[k]
+            for a in range(3):
+                r_ = P[a] - X[k, a]
+                cost += w2 * r_ * r_
+                W[k, a, a] += w2
+                e[k, a] += w2 * r_
+            used[k] = True
+        for v in range(nv):
+            cf = vconf[v, k]
+            if not cf > 0:
+                continue
+            K = Ks[v]
+            Rv = Rs[v]
+            hh[:] = 0.0
+            for a in range(3):
+                xc = ts[v, a] + Rv[a, 0] * P[0] + Rv[a, 1] * P[1] + Rv[a, 2] * P[2]
+                for bb in range(3):
+                    hh[bb] += K[bb, a] * xc
+            front = hh[2] > 1e-6
+            hz = hh[2] if front else 1.0
+            wq = np.sqrt(w_2d * cf) if front else 0.0
+            u0 = hh[0] / hz
+            u1 = hh[1] / hz
+            r0 = (u0 - uvs[v, k, 0]) * wq
+            r1 = (u1 - uvs[v, k, 1]) * wq
+            cost += r0 * r0 + r1 * r1
+            if not jac or wq == 0.0:
+                continue
+            f = wq / hz
+            for bb in range(3):
+                d0 = (K[0, 0] - u0 * K[2, 0]) * Rv[0, bb] + (K[0, 1] - u0 * K[2, 1]) * Rv[1, bb]
+                d0 += (K[0, 2] - u0 * K[2, 2]) * Rv[2, bb]
+                d1 = (K[1, 0] - u1 * K[2, 0]) * Rv[0, bb] + (K[1, 1] - u1 * K[2, 1]) * Rv[1, bb]
+                d1 += (K[1, 2] - u1 * K[2, 2]) * Rv[2, bb]
+                M[0, bb] = f * d0
+                M[1, bb] = f * d1
+            for a in range(3):
+                e[k, a] += M[0, a] * r0 + M[1, a] * r1
+                for bb in range(3):
+                    W[k, a, bb] += M[0, a] * M[0, bb] + M[1, a] * M[1, bb]
+            used[k] = True
+    # priors
+    pc, pg, Hl, act, _r2 = _limit_kernel(theta, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, jac)
+    if w_pose > 0:
+        cost += w_pose * pc
+    if fit_shape and w_shape > 0:
+        for i in range(nb):
+            cost += w_shape * b[i] * b[i]
+    if temporal:
+        for i in range(_NT):
+            d_ = x[i] - th_prev[i]
+            cost += w_temp * d_ * d_
+    if not jac:
+        return cost, act
+    g[:] = 0.0
+    for j in range(24):  # Mw = G Jr: dtheta -> world rotation vector
+        Jr = Mw[j].copy()
+        for r in range(3):
+            for cc in range(3):
+                Mw[j, r, cc] = (
+                    G[j, r, 0] * Jr[0, cc] + G[j, r, 1] * Jr[1, cc] + G[j, r, 2] * Jr[2, cc]
+                )
+    nka = combo_a.shape[0]
+    lever = np.zeros((nka, 3))
+    for n in range(npair):
+        for ci in range(pc_ptr[n], pc_ptr[n + 1]):
+            cb = pc_cb[ci]
+            a = combo_a[cb]
+            for r in range(3):
+                lever[cb, r] += term[n, r] - c[n] * gj[a, r]
+    if mode == 1:
+        # gradient only: pose by levers, s and t directly, betas in reverse mode
+        for k in range(26):
+            if not used[k]:
+                continue
+            e0, e1, e2 = e[k, 0], e[k, 1], e[k, 2]
+            for ci in range(kc_ptr[k], kc_ptr[k + 1]):
+                cb = kc_cb[ci]
+                a = combo_a[cb]
+                L0, L1, L2 = lever[cb, 0], lever[cb, 1], lever[cb, 2]
+                y0 = L1 * e2 - L2 * e1  # L x e
+                y1 = L2 * e0 - L0 * e2
+                y2 = L0 * e1 - L1 * e0
+                for cc in range(3):
+                    g[3 * a + cc] += s * (Mw[a, 0, cc] * y0 + Mw[a, 1, cc] * y1 + Mw[a, 2, cc] * y2)
+            g[i_s] += kp[k, 0] * e0 + kp[k, 1] * e1 + kp[k, 2] * e2
+            g[i_s + 1] += e0
+            g[i_s + 2] += e1
+            g[i_s + 3] += e2
+        if fit_shape:
+            # d kp_k / d beta = sum_n G_i dq_n + c_n dg_i, dg_i = sum_{a anc i} G_p(a) dO_a:
+            # g_beta = s sum_n dq_n^T G_i^T e_k(n) + s sum_a dO_a^T G_p(a)^T Y_a, Y = subtree sums
+            # of y_i = sum_n c_n e_k(n)
+            Y = np.zeros((24, 3))
+            for n in range(npair):
+                k = kp_idx[n]
+                if not used[k]:
+                    continue
+                i = j_idx[n]
+                for cc in range(3):
+                    ge = G[i, 0, cc] * e[k, 0] + G[i, 1, cc] * e[k, 1] + G[i, 2, cc] * e[k, 2]
+                    for bb in range(nb):
+                        g[_NT + bb] += s * dq[n, cc, bb] * ge
+                    Y[i, cc] += c[n] * e[k, cc]
+            for jj in range(23, -1, -1):
+                j = order[jj]
+                p = parents[j]
+                if p < 0:
+                    for cc in range(3):
+                        for bb in range(nb):
+                            g[_NT + bb] += s * dO[j, cc, bb] * Y[j, cc]
+                else:
+                    for cc in range(3):
+                        ge = G[p, 0, cc] * Y[j, 0] + G[p, 1, cc] * Y[j, 1] + G[p, 2, cc] * Y[j, 2]
+                        for bb in range(nb):
+                            g[_NT + bb] += s * dO[j, cc, bb] * ge
+                    for cc in range(3):
+                        Y[p, cc] += Y[j, cc]
+    else:
+        # normal equations: per keypoint J_k (3 x n_k) on its nonzero columns
+        nka_max = 0
+        for k in range(26):
+            nka_max = max(nka_max, kc_ptr[k + 1] - kc_ptr[k])
+        ncol_max = 3 * nka_max + nbf + 4
+        Jk = np.empty((3, ncol_max))
+        Bk = np.empty((3, ncol_max))
+        cols = np.empty(ncol_max, dtype=np.int64)
+        Jb = np.zeros((26 if fit_shape else 0, 3, nb))
+        if fit_shape:
+            dg = np.empty((24, 3, nb))
+            for jj in range(24):
+                j = order[jj]
+                p = parents[j]
+                if p < 0:
+                    dg[j] = dO[j]
+                else:
+                    for r in range(3):
+                        for bb in range(nb):
+                            dg[j, r, bb] = dg[p, r, bb] + (G[p, r, 0] * dO[j, 0, bb] + G[p, r, 1] * dO[j, 1, bb]
+                                                           + G[p, r, 2] * dO[j, 2, bb])  # fmt: skip
+            for n in range(npair):
+                k = kp_idx[n]
+                if not used[k]:
+                    continue
+                i = j_idx[n]
+                for r in range(3):
+                    for bb in range(nb):
+                        Jb[k, r, bb] += (G[i, r, 0] * dq[n, 0, bb] + G[i, r, 1] * dq[n, 1, bb]
+                                         + G[i, r, 2] * dq[n, 2, bb] + c[n] * dg[i, r, bb])  # fmt: skip
+        for i in range(n_params):
+            for j in range(n_params):
+                H[i, j] = 0.0
+        for k in range(26):
+            if not used[k]:
+                continue
+            nc = 0
+            for ci in range(kc_ptr[k], kc_ptr[k + 1]):
+                cb = kc_cb[ci]
+                a = combo_a[cb]
+                L0, L1, L2 = lever[cb, 0], lever[cb, 1], lever[cb, 2]
+                for cc in range(3):
+                    m0, m1, m2 = Mw[a, 0, cc], Mw[a, 1, cc], Mw[a, 2, cc]
+                    Jk[0, nc] = s * (m1 * L2 - m2 * L1)
+                    Jk[1, nc] = s * (m2 * L0 - m0 * L2)
+                    Jk[2, nc] = s * (m0 * L1 - m1 * L0)
+                    cols[nc] = 3 * a + cc
+                    nc += 1
+            if fit_shape:
+                for bb in range(nb):
+                    for r in range(3):
+                        Jk[r, nc] = s * Jb[k, r, bb]
+                    cols[nc] = _NT + bb
+                    nc += 1
+            for r in range(3):
+                Jk[r, nc] = kp[k, r]
+            cols[nc] = i_s
+            nc += 1
+            for a in range(3):
+                for r in range(3):
+                    Jk[r, nc] = 1.0 if r == a else 0.0
+                cols[nc] = i_s + 1 + a
+                nc += 1
+            Wk = W[k]
+            for j in range(nc):
+                j0, j1, j2 = Jk[0, j], Jk[1, j], Jk[2, j]
+                Bk[0, j] = Wk[0, 0] * j0 + Wk[0, 1] * j1 + Wk[0, 2] * j2
+                Bk[1, j] = Wk[1, 0] * j0 + Wk[1, 1] * j1 + Wk[1, 2] * j2
+                Bk[2, j] = Wk[2, 0] * j0 + Wk[2, 1] * j1 + Wk[2, 2] * j2
+            e0, e1, e2 = e[k, 0], e[k, 1], e[k, 2]
+            for i in range(nc):
+                ci_ = cols[i]
+                a0, a1, a2 = Jk[0, i], Jk[1, i], Jk[2, i]
+                g[ci_] += a0 * e0 + a1 * e1 + a2 * e2
+                for j in range(i, nc):  # cols are increasing: upper triangle of H
+                    H[ci_, cols[j]] += a0 * Bk[0, j] + a1 * Bk[1, j] + a2 * Bk[2, j]
+        for i in range(n_params):
+            for j in range(i + 1, n_params):
+                H[j, i] = H[i, j]
+    # prior terms
+    if w_pose > 0:
+        for j in range(1, 24):
+            for cc in range(3):
+                g[3 * j + cc] += w_pose * pg[j, cc]
+                if mode == 2:
+                    H[3 * j + cc, 3 * j + cc] += w_pose * w_rest
+                    if act[j - 1]:
+                        for c2 in range(3):
+                            H[3 * j + cc, 3 * j + c2] += w_pose * Hl[j - 1, cc, c2]
+    if fit_shape and w_shape > 0:
+        for i in range(nb):
+            g[_NT + i] += w_shape * b[i]
+            if mode == 2:
+                H[_NT + i, _NT + i] += w_shape
+    if temporal:
+        for i in range(_NT):
+            g[i] += w_temp * (x[i] - th_prev[i])
+            if mode == 2:
+                H[i, i] += w_temp
+    return cost, act
+
+
+# The Cholesky factor's dot products may be reassociated (SIMD): rounding-level differences
+# only, 17 instead of 44 us for the 86 x 86 system; no other fast-math assumption (a NaN or
+# non-positive pivot is still caught).
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+def _cholesky_solve(A, rhs):
+    """Solve A x = rhs for symmetric A in place (lower Cholesky factor overwrites A);
+    -> (x, ok) (ok False: not positive definite)."""
+    m = A.shape[0]
+    for j in range(m):
+        d = A[j, j]
+        for k in range(j):
+            d -= A[j, k] * A[j, k]
+        if not d > 0.0:
+            return rhs, False
+        d = np.sqrt(d)
+        A[j, j] = d
+        inv = 1.0 / d
+        for i in range(j + 1, m):
+            s = A[i, j]
+            for k in range(j):
+                s -= A[i, k] * A[j, k]
+            A[i, j] = s * inv
+    y = rhs.copy()
+    for i in range(m):
+        s = y[i]
+        for k in range(i):
+            s -= A[i, k] * y[k]
+        y[i] = s / A[i, i]
+    for i in range(m - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, m):
+            s -= A[k, i] * y[k]
+        y[i] = s / A[i, i]
+    return y, True
+
+
+@njit
+def _lm_step(H, g, lam, max_step, free, n_params):
+    """Damped Gauss-Newton step on the free columns, each joint's rotation capped at
+    max_step (Refiner._lm_step). -> (step, ok)."""
+    m = free.shape[0]
+    A = np.empty((m, m))
+    rhs = np.empty(m)
+    for i in range(m):
+        fi = free[i]
+        for j in range(i + 1):
+            A[i, j] = H[fi, free[j]]
+        A[i, i] = A[i, i] * (1.0 + lam) + 1e-9
+        rhs[i] = -g[fi]
+    dx, ok = _cholesky_solve(A, rhs)
+    step = np.zeros(n_params)
+    if not ok:
+        return step, False
+    for i in range(m):
+        step[free[i]] = dx[i]
+    mx = 0.0
+    mag = np.empty(24)
+    for j in range(24):
+        mag[j] = np.sqrt(step[3 * j] ** 2 + step[3 * j + 1] ** 2 + step[3 * j + 2] ** 2)
+        mx = max(mx, mag[j])
+    if mx > max_step:
+        for j in range(24):
+            f = min(1.0, max_step / max(mag[j], 1e-12))
+            for cc in range(3):
+                step[3 * j + cc] *= f
+    return step, True
+
+
+@njit
+def _quad(H, g, step):
+    """2 g.step + step^T H step (the undamped model's change)."""
+    n = step.shape[0]
+    v = 0.0
+    for i in range(n):
+        si = step[i]
+        if si == 0.0:
+            continue
+        hs = 0.0
+        for j in range(n):
+            hs += H[i, j] * step[j]
+        v += si * (2.0 * g[i] + hs)
+    return v
+
+
+@njit
+def _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose):
+    """Refiner._limit_correction: re-solve with the limits a step newly crosses linearised
+    at its end (instead of a rejected step)."""
+    perm, lo_t, hi_t, Ap, An, w_limit, w_rest, free = (tabs[17], tabs[18], tabs[19], tabs[20],
+                                                         tabs[21], tabs[22], tabs[23], tabs[25])  # fmt: skip
+    th_n = (x[:_NT] + step[:_NT]).reshape(24, 3)
+    _c, gl, Hl, act_n, r2 = _limit_kernel(th_n, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, True)
+    any_new = False
+    pen = 0.0
+    for i in range(act_n.shape[0]):
+        if act_n[i] and not active[i]:
+            any_new = True
+            pen += r2[i]
+    if not any_new:
+        return step
+    pred = _quad(H, g, step)
+    pen *= w_pose * w_limit
+    if pred + pen < 0.5 * pred:
+        return step
+    Hc = H.copy()
+    gc = g.copy()
+    for i in range(act_n.shape[0]):
+        if not (act_n[i] and not active[i]):
+            continue
+        j = i + 1
+        for r in range(3):
+            gb = w_pose * (gl[j, r] - w_rest * th_n[j, r])
+            for cc in range(3):
+                hb = w_pose * Hl[i, r, cc]
+                Hc[3 * j + r, 3 * j + cc] += hb
+                gb -= hb * step[3 * j + cc]
+            gc[3 * j + r] += gb
+    st2, ok = _lm_step(Hc, gc, lam, max_step, free, x.shape[0])
+    return st2 if ok else step
+
+
+@njit
+def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol):
+    """Levenberg-Marquardt from x0 (Refiner.solve_lm_reference's loop, fused).
+    -> (x, cost0, cost, accepted, kp (26, 3), joints (24, 3)) of the returned state."""
+    n = x0.shape[0]
+    H = np.empty((n, n))
+    g = np.empty(n)
+    kp = np.empty((26, 3))
+    gj = np.empty((24, 3))
+    kp_n = np.empty((26, 3))
+    gj_n = np.empty((24, 3))
+    x = x0.copy()
+    i_s = n - 4
+    a = _frame(ti, tf, fx, fv)
+    tabs = a[0]
+    free = tabs[25]
+    w_pose = a[11]
+    cost, active = _evaluate(x, 2 if iters > 0 else 0, a, H, g, kp, gj)
+    active = active.copy()
+    c0 = cost
+    acc = 0
+    for it in range(iters):
+        step, ok = _lm_step(H, g, lam, max_step, free, n)
+        if not ok:
+            lam *= 10.0
+            continue
+        if tol > 0 and -_quad(H, g, step) < tol * cost:
+            break
+        if w_pose > 0:
+            step = _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose)
+        xn = x + step
+        xn[i_s] = max(xn[i_s], 1e-3)
+        cn, act_n = _evaluate(xn, 0, a, H, g, kp_n, gj_n)
+        if cn < cost:
+            done = cost - cn < tol * cost
+            x = xn
+            cost = cn
+            kp[:] = kp_n
+            gj[:] = gj_n
+            active = act_n.copy()
+            lam = max(lam / 3.0, 1e-7)
+            acc += 1
+            if done:
+                break
+            if it + 1 < iters:  # H, g at the new point only when another step follows
+                _evaluate(x, 2, a, H, g, kp_n, gj_n)
+        else:
+            lam = min(lam * 8.0, 1e8)
+    return x, c0, cost, acc, kp, gj
+
+
+@njit
+def adam_solve(x0, ti, tf, fx, fv, iters, lrv, beta1, beta2, free_mask):
+    """Adam from x0 (Refiner.solve_adam_reference's loop, fused; gradient-only evaluations).
+    -> (x, cost0, cost, kp (26, 3), joints (24, 3))."""
+    n = x0.shape[0]
+    g = np.empty(n)
+    H = np.empty((0, 0))
+    kp = np.empty((26, 3))
+    gj = np.empty((24, 3))
+    x = x0.copy()
+    i_s = n - 4
+    m = np.zeros(n)
+    v = np.zeros(n)
+    a = _frame(ti, tf, fx, fv)
+    c0 = -1.0
+    b1p = 1.0
+    b2p = 1.0
+    for i in range(iters):
+        cost, _act = _evaluate(x, 1, a, H, g, kp, gj)
+        if i == 0:
+            c0 = cost
+        b1p *= beta1
+        b2p *= beta2
+        for j in range(n):
+            gg = 2.0 * g[j]
+            m[j] = beta1 * m[j] + (1 - beta1) * gg
+            v[j] = beta2 * v[j] + (1 - beta2) * gg * gg
+            mh = m[j] / (1 - b1p)
+            vh = v[j] / (1 - b2p)
+            x[j] = x[j] - free_mask[j] * lrv[j] * mh / (np.sqrt(vh) + 1e-8)
+        x[i_s] = max(x[i_s], 1e-3)
+    cost, _act = _evaluate(x, 0, a, H, g, kp, gj)
+    if c0 < 0:
+        c0 = cost
+    return x, c0, cost, kp, gj
+
+
+@njit
+def evaluate(x, mode, ti, tf, fx, fv):
+    """:func:`_evaluate` as one call (for the tests): -> (cost, H, g, kp, joints)."""
+    n = x.shape[0]
+    H = np.zeros((n, n)) if mode == 2 else np.zeros((0, 0))
+    g = np.zeros(n)
+    kp = np.empty((26, 3))
+    gj = np.empty((24, 3))
+    cost, _act = _evaluate(x, mode, _frame(ti, tf, fx, fv), H, g, kp, gj)
+    return cost, H, g, kp, gj
