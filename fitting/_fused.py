@@ -148,12 +148,16 @@ def _tables(ti, tf):
 _VIEW = 9 + 9 + 3 + 52 + 26  # one view in the packed view array: K, R, t, uv (26, 2), conf (26,)
 
 
-def pack_frame(X, wq3, has3, views, w_2d, w_pose, w_shape, w_temp, th_prev, temporal, bfix):
+def pack_frame(X, wq3, has3, views, w_2d, w_pose, shape_mu, shape_prec, w_temp, th_prev,
+               temporal, bfix):  # fmt: skip
     """A frame's data as two float64 arrays (fx, fv) for the kernels (:func:`_frame`):
     X (26, 3), wq3 (26,) sqrt L3D weights (0 = unused), views = (Ks, Rs, ts, uvs, vconf)
-    stacked, th_prev (72,), bfix (B,) the fixed betas (when the shape is not fitted)."""
+    stacked, the shape prior ``(beta - mu)^T prec (beta - mu)`` (mu (B,), prec (B, B); the
+    paper's ``w_shape |beta|^2`` is mu = 0, prec = w_shape I), th_prev (72,), bfix (B,) the
+    fixed betas (when the shape is not fitted)."""
     fx = np.concatenate([np.ravel(X), wq3, np.ravel(th_prev), np.ravel(bfix),
-                         [float(has3), float(temporal), w_2d, w_pose, w_shape, w_temp]])  # fmt: skip
+                         [float(has3), float(temporal), w_2d, w_pose, 0.0, w_temp],
+                         np.ravel(shape_mu), np.ravel(shape_prec)])  # fmt: skip
     Ks, Rs, ts, uvs, vconf = views
     nv = Ks.shape[0]
     fv = np.concatenate([Ks.reshape(nv, 9), Rs.reshape(nv, 9), ts.reshape(nv, 3),
@@ -179,8 +183,10 @@ def _frame(ti, tf, fx, fv):
     ts = np.ascontiguousarray(V[:, 18:21])
     uvs = np.ascontiguousarray(V[:, 21:73]).reshape(nv, 26, 2)
     vconf = np.ascontiguousarray(V[:, 73:99])
+    mu = fx[o + 6 : o + 6 + nb]
+    prec = fx[o + 6 + nb : o + 6 + nb + nb * nb].reshape(nb, nb)
     return (_tables(ti, tf), bfix, X, wq3, has3, Ks, Rs, ts, uvs, vconf, fx[o + 2], fx[o + 3],
-            fx[o + 4], fx[o + 5], th_prev, temporal)  # fmt: skip
+            mu, prec, fx[o + 5], th_prev, temporal)  # fmt: skip
 
 
 @njit
@@ -195,10 +201,10 @@ def _rest(b, o_base, o_lin, q_base, q_lin):
 def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
     """Cost of the refinement at x; mode 0: cost only, 1: + g = J^T r (H untouched),
     2: + H = J^T J (damping-free normal equations, all terms). ``fr`` = (tabs, bfix, X, wq3,
-    has3, Ks, Rs, ts, uvs, vconf, w_2d, w_pose, w_shape, w_temp, th_prev, temporal): the
+    has3, Ks, Rs, ts, uvs, vconf, w_2d, w_pose, mu, prec, w_temp, th_prev, temporal): the
     Refiner's tables and the frame's data. kp_out (26, 3), gj_out (24, 3): model-space
     keypoints and joints at x. -> (cost, prior active (23,) bool)."""
-    (tabs, bfix, X, wq3, has3, Ks, Rs, ts, uvs, vconf, w_2d, w_pose, w_shape, w_temp, th_prev,
+    (tabs, bfix, X, wq3, has3, Ks, Rs, ts, uvs, vconf, w_2d, w_pose, mu, prec, w_temp, th_prev,
      temporal) = fr  # fmt: skip
     (parents, order, j_idx, kp_idx, c, p_pose, dO, dq, o_base, o_lin, q_base, q_lin, pc_ptr,
      pc_cb, combo_a, kc_ptr, kc_cb, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, fit_shape,
@@ -313,9 +319,11 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
     pc, pg, Hl, act, _r2 = _limit_kernel(theta, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, jac)
     if w_pose > 0:
         cost += w_pose * pc
-    if fit_shape and w_shape > 0:
+    if fit_shape:  # shape prior (beta - mu)^T prec (beta - mu)
+        db = b - mu
+        pdb = prec @ db
         for i in range(nb):
-            cost += w_shape * b[i] * b[i]
+            cost += db[i] * pdb[i]
     if temporal:
         for i in range(_NT):
             d_ = x[i] - th_prev[i]
@@ -476,11 +484,12 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
                     if act[j - 1]:
                         for c2 in range(3):
                             H[3 * j + cc, 3 * j + c2] += w_pose * Hl[j - 1, cc, c2]
-    if fit_shape and w_shape > 0:
+    if fit_shape:
         for i in range(nb):
-            g[_NT + i] += w_shape * b[i]
+            g[_NT + i] += pdb[i]
             if mode == 2:
-                H[_NT + i, _NT + i] += w_shape
+                for j in range(nb):
+                    H[_NT + i, _NT + j] += prec[i, j]
     if temporal:
         for i in range(_NT):
             g[i] += w_temp * (x[i] - th_prev[i])
@@ -708,3 +717,74 @@ def evaluate(x, mode, ti, tf, fx, fv):
     gj = np.empty((24, 3))
     cost, _act = _evaluate(x, mode, _frame(ti, tf, fx, fv), H, g, kp, gj)
     return cost, H, g, kp, gj
+
+
+@njit
+def shape_info(x, ti, tf, fx, fv):
+    """The shape information at x: the Schur complement of H = J^T J (all terms) on the
+    betas, the other free parameters eliminated (Cholesky), minus the shape prior's
+    precision (Refiner.shape_information). -> (B, B)."""
+    n = x.shape[0]
+    fr = _frame(ti, tf, fx, fv)
+    tabs = fr[0]
+    free = tabs[25]
+    nb = ti[1]
+    H = np.zeros((n, n))
+    g = np.zeros(n)
+    kp = np.empty((26, 3))
+    gj = np.empty((24, 3))
+    _evaluate(x, 2, fr, H, g, kp, gj)
+    oth = np.empty(free.shape[0], dtype=np.int64)
+    m = 0
+    for i in range(free.shape[0]):
+        if free[i] < _NT or free[i] >= _NT + nb:
+            oth[m] = free[i]
+            m += 1
+    A = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            A[i, j] = H[oth[i], oth[j]]
+        A[i, i] += 1e-9
+    S = H[_NT : _NT + nb, _NT : _NT + nb].copy()
+    rhs = np.empty(m)
+    Z = np.empty((nb, m))
+    ok = True
+    for b in range(nb):  # Z[b] = A^-1 H[oth, beta_b] (one factorisation, reused)
+        for i in range(m):
+            rhs[i] = H[oth[i], _NT + b]
+        if b == 0:
+            z, ok = _cholesky_solve(A, rhs)
+            if not ok:
+                return np.zeros((nb, nb))
+        else:
+            z = _chol_solve_factored(A, rhs)
+        Z[b] = z
+    for a in range(nb):
+        for b in range(nb):
+            v = 0.0
+            for i in range(m):
+                v += H[oth[i], _NT + a] * Z[b, i]
+            S[a, b] -= v
+    prec = fr[13]
+    for a in range(nb):
+        for b in range(nb):
+            S[a, b] -= prec[a, b]
+    return 0.5 * (S + S.T)
+
+
+@njit
+def _chol_solve_factored(L, rhs):
+    """Solve with the lower factor :func:`_cholesky_solve` left in L."""
+    m = L.shape[0]
+    y = rhs.copy()
+    for i in range(m):
+        s = y[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    for i in range(m - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, m):
+            s -= L[k, i] * y[k]
+        y[i] = s / L[i, i]
+    return y

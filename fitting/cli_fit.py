@@ -3,7 +3,8 @@
 IN (npz): ``kp3d (T, 26, 3)`` metres in camera space (Halpe-26 order); optional
 ``conf (T, 26)``, ``kp2d (T, 26, 2)`` pixels and ``K (3, 3)`` (then L2D is used;
 the 2D points are taken as undistorted). OUT (npz): ``poses (T, 72)``,
-``betas (10,)`` (the last frame's shape: the sequence's running estimate),
+``betas (10,)`` (the sequence's one shape: its posterior over all frames, the shape
+prior counted once),
 ``trans (T, 3)``, ``scale (T,)``, ``kp3d_fit (T, 26, 3)``, ``tracking (T,)``.
 
 Frames are fitted in order with the streaming fitter (KAMA on the first frame,
@@ -81,12 +82,13 @@ def load_input(path) -> dict:
 def fit_sequence(data: dict, body, cfg) -> dict:
     """Fit every frame of ``data`` (as :func:`load_input` returns) -> OUT arrays.
 
-    With ``cfg.fit_shape`` the sequence is fitted twice: first with the shape free
-    per frame (the median over frames becomes the sequence's betas), then with
-    that shape fixed, so every frame of OUT shares the one ``betas``."""
+    With ``cfg.fit_shape`` the sequence is fitted twice: first with the shape free, the
+    whole sequence one shape window (StreamingFitter's shape posterior: every frame's data
+    accumulate, the shape prior counts once), then with that shape fixed, so every frame of
+    OUT shares the one ``betas``."""
     betas = None
     if cfg.fit_shape:
-        betas = np.median(_run(data, body, cfg, None)["shapes"], axis=0)
+        betas = _run(data, body, cfg, None)["betas"]
         cfg = cfg.model_copy(update={"fit_shape": False})
     out = _run(data, body, cfg, betas)
     out.pop("shapes")
@@ -105,7 +107,8 @@ def _run(data: dict, body, cfg, betas) -> dict:
     cams = None
     if "K" in data:
         cams = {"cam": CameraModel("cam", K=data["K"], dist=np.zeros(5), size_wh=(1, 1))}
-    fitter = StreamingFitter(body, cfg, betas=betas)
+    # the whole sequence is one shape window: its posterior (the prior counted once) is OUT's
+    fitter = StreamingFitter(body, cfg, betas=betas, shape_frames=T)
     poses = np.zeros((T, 72))
     trans = np.zeros((T, 3))
     scale = np.zeros(T)
@@ -127,7 +130,8 @@ def _run(data: dict, body, cfg, betas) -> dict:
         shapes[t] = p.betas
         tracking.append(p.tracking)
     return {"poses": poses, "trans": trans, "scale": scale, "kp3d_fit": kpf,
-            "tracking": np.array(tracking), "shapes": shapes}  # fmt: skip
+            "tracking": np.array(tracking), "shapes": shapes,
+            "betas": np.pad(fitter.betas[:10], (0, max(0, 10 - fitter.betas.size)))}  # fmt: skip
 
 
 def main(args) -> int:

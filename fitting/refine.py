@@ -175,12 +175,16 @@ class View:
 @dataclass
 class FrameData:
     """What one frame is fitted to: x (26, 3) keypoints, conf (26,), views (L2D),
-    theta_prev (24, 3) for the temporal term (None = no temporal term)."""
+    theta_prev (24, 3) for the temporal term (None = no temporal term); shape_prior
+    (mean (B,), precision (B, B)): the shape term ``(beta - mean)^T precision (beta - mean)``
+    instead of ``w_shape |beta|^2`` (None) — a sequence's running shape posterior, so that
+    the prior is counted once per person, not once per frame (StreamingFitter)."""
 
     x: np.ndarray
     conf: np.ndarray
     views: list[View] = field(default_factory=list)
     theta_prev: np.ndarray | None = None
+    shape_prior: tuple[np.ndarray, np.ndarray] | None = None
 
 
 @dataclass
@@ -245,6 +249,7 @@ class Refiner:
         self.free = np.nonzero(free)[0]
         self._any_frozen = not bool(free.all())
         self._free_mask = free
+        self._shape_prec = self.w_shape * np.eye(self.nb)
         self._tabs = _fused.build_tables(self.kin, self.prior, self.fit_shape, self.free)
         self._no_views = (np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3)),
                           np.zeros((0, N_KP, 2)), np.zeros((0, N_KP)))  # fmt: skip
@@ -262,6 +267,7 @@ class Refiner:
         st = self.unpack(x)
         self.solve_lm(st, fd, iters=1)
         self.solve_adam(st, fd, iters=1)
+        self.shape_information(st, fd)
         fd.theta_prev = st.theta
         self.solve_lm(st, fd, iters=1)
         self._last_fk = self._last_eval = None
@@ -365,7 +371,12 @@ class Refiner:
             pr = self.prior
             self._last_eval = (key, st, (pc, pg, pHl) if self.w_pose > 0 else None,
                                pr.last_active, pr.last_r2)  # fmt: skip
-        if self.fit_shape and self.w_shape > 0:
+        sp = fd.shape_prior if self.fit_shape else None
+        if sp is not None:
+            db = betas - sp[0]
+            pdb = sp[1] @ db
+            cost += float(db @ pdb)
+        elif self.fit_shape and self.w_shape > 0:
             cost += self.w_shape * float(betas @ betas)
         temporal = fd.theta_prev is not None and self.w_temporal > 0
         if temporal:
@@ -375,7 +386,9 @@ class Refiner:
             return cost, None, None
         if self.w_pose > 0:
             g[:_NT] += self.w_pose * pg.ravel()
-        if self.fit_shape and self.w_shape > 0:
+        if sp is not None:
+            g[self._sl_beta] += pdb
+        elif self.fit_shape and self.w_shape > 0:
             g[self._sl_beta] += self.w_shape * betas
         if temporal:
             g[:_NT] += self.w_temporal * dth
@@ -383,6 +396,8 @@ class Refiner:
             return cost, None, g
         # constant diagonal: pull to rest, shape prior, temporal term
         H.flat[:: self.n_params + 1] += self._diag_t if temporal else self._diag
+        if sp is not None:  # the diagonal holds w_shape I: replace it by the precision
+            H[self._sl_beta, self._sl_beta] += sp[1] - self.w_shape * np.eye(self.nb)
         if self.w_pose > 0 and pHl is not None:
             H.flat[self._prior_flat] += (self.w_pose * pHl).ravel()
         return cost, H, g
@@ -444,10 +459,37 @@ class Refiner:
         temporal = fd.theta_prev is not None and self.w_temporal > 0
         th_prev = carray(fd.theta_prev).ravel() if temporal else np.zeros(_NT)
         bfix = np.zeros(self.nb) if betas_fixed is None else betas_fixed
+        sp = fd.shape_prior
+        if sp is None:
+            mu, prec = np.zeros(self.nb), self._shape_prec
+        else:
+            mu, prec = sp
         fx, fv = _fused.pack_frame(xc, wq3, self.w_3d > 0 and sel.size > 0, vk, self.w_2d,
-                                   self.w_pose, self.w_shape, self.w_temporal, th_prev, temporal,
+                                   self.w_pose, mu, prec, self.w_temporal, th_prev, temporal,
                                    bfix)  # fmt: skip
         return (*self._tabs, fx, fv)
+
+    def shape_information(self, state: FitState, fd: FrameData) -> np.ndarray:
+        """What the frame's data (and pose prior) tell about the shape at ``state``: the
+        Gauss-Newton information on betas (B, B) with pose, scale and translation eliminated
+        (Schur complement of J^T J), the shape prior left out — the amount by which a
+        sequence's shape posterior precision grows with this frame."""
+        if not self.fit_shape:
+            return np.zeros((self.nb, self.nb))
+        return _fused.shape_info(self.pack(state), *self._fused_args(fd, state.betas))
+
+    def shape_information_reference(self, state: FitState, fd: FrameData) -> np.ndarray:
+        """:meth:`shape_information` in numpy (the tests' reference)."""
+        x = self.pack(state)
+        _, H, _ = self.evaluate(x, fd, state.betas)
+        ib = self._ib
+        oth = np.setdiff1d(self.free, ib)
+        Hbo = H[np.ix_(ib, oth)]
+        Hoo = H[np.ix_(oth, oth)]
+        Hoo.flat[:: oth.size + 1] += 1e-9
+        S = H[np.ix_(ib, ib)] - Hbo @ np.linalg.solve(Hoo, Hbo.T)
+        S -= self._shape_prec if fd.shape_prior is None else fd.shape_prior[1]
+        return 0.5 * (S + S.T)
 
     def solve_lm(self, init: FitState, fd: FrameData, iters: int = 5, lam: float = 1e-2,
                  max_step: float = 0.3, tol: float = 0.0):  # fmt: skip

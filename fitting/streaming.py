@@ -14,7 +14,15 @@ frame; the fitter keeps its own state (previous solution, running shape):
    gives K, distortion and extrinsics; ``kp.frame`` is "world" or
    "camera:<name>");
 5. a warm start that ends far from the keypoints (RMS above
-   :data:`REINIT_RMS_M`, e.g. after a fast turn) is redone from KAMA.
+   :data:`REINIT_RMS_M`, e.g. after a fast turn) is redone from KAMA;
+6. with ``cfg.iters == 0`` (KAMA only) every frame is KAMA's own fit.
+
+Shape: a person has one shape, and the shape prior ``w_shape |beta|^2`` is counted once per
+person, not once per frame. For the first ``shape_frames`` tracked frames the betas are
+refined with the running shape posterior as their prior, ``(beta - mu)^T Lambda (beta - mu)``
+(``mu`` = the last estimate, ``Lambda`` = ``w_shape I`` plus every earlier frame's shape
+information, :meth:`Refiner.shape_information`: a Gauss-Newton information filter on a
+static parameter); then ``mu`` is kept fixed.
 """
 
 from __future__ import annotations
@@ -34,8 +42,9 @@ log = logging.getLogger(__name__)
 
 MIN_KEYPOINTS = 6
 REINIT_RMS_M = 0.06
-# With a free shape, the betas are refined per frame for this many tracked frames; then the
-# median of those is kept fixed (a person's shape does not change; the fit gets cheaper).
+# With a free shape, the betas are refined for this many tracked frames (the shape posterior
+# accumulating over them); then the estimate is kept fixed (a person's shape does not change;
+# the fit gets cheaper).
 SHAPE_FRAMES = 30
 # LM stops early when an accepted step lowers the cost by less than this fraction (a warm
 # start often converges in 2-3 iterations; same accuracy on bench/fitting.py's motions).
@@ -87,9 +96,10 @@ class StreamingFitter:
     """One person, one call per frame; see the module docstring.
 
     ``betas``: a known body shape (10,), fixed when ``cfg.fit_shape`` is False,
-    else the starting estimate (the shape then follows the refinement)."""
+    else the starting estimate (the shape then follows the refinement); ``shape_frames``:
+    the shape window in tracked frames (default :data:`SHAPE_FRAMES`)."""
 
-    def __init__(self, body, cfg=None, betas=None) -> None:
+    def __init__(self, body, cfg=None, betas=None, shape_frames: int | None = None) -> None:
         from mocapd.daemon.config import FittingConfig
         from mocapd.fitting import load_body_model
 
@@ -101,6 +111,7 @@ class StreamingFitter:
                   w_shape=c.w_shape, w_temporal=c.w_temporal)  # fmt: skip
         self.refiner = Refiner(self.body, fit_shape=c.fit_shape, **kw)
         self._refiner_fixed = Refiner(self.body, fit_shape=False, **kw) if c.fit_shape else None
+        self.shape_frames = int(SHAPE_FRAMES if shape_frames is None else shape_frames)
         self._betas0 = np.zeros(self.refiner.nb)
         if betas is not None:  # a known shape: the start (fit_shape) or fixed (not fit_shape)
             b = np.asarray(betas, dtype=np.float64).ravel()[: self.refiner.nb]
@@ -112,8 +123,19 @@ class StreamingFitter:
         self._prev: FitState | None = None
         self._lost = False
         self._betas = self._betas0.copy()
-        self._shapes: list[np.ndarray] = []
+        self._n_shape = 0
+        self._shape_prec = self.cfg.w_shape * np.eye(self.refiner.nb)
         self._shape_fixed = not self.cfg.fit_shape
+
+    @property
+    def betas(self) -> np.ndarray:
+        """The current shape estimate (B,) (fixed after ``shape_frames`` tracked frames)."""
+        return self._betas.copy()
+
+    @property
+    def shape_precision(self) -> np.ndarray:
+        """The shape posterior's precision (B, B) (``w_shape I`` before any frame)."""
+        return self._shape_prec.copy()
 
     def _solve(self, init: FitState, fd: FrameData):
         """-> (FitState, its FKState or None)."""
@@ -163,18 +185,20 @@ class StreamingFitter:
         views = views_for(kp, cameras, min_conf=self.cfg.min_conf) if self.cfg.w_2d > 0 else []
         timings: dict = {}
         tracking = "tracking"
-        warm = self._prev is not None and not self._lost
+        warm = self._prev is not None and not self._lost and self.cfg.iters > 0
+        sp = None if self._shape_fixed else (self._betas, self._shape_prec)
         if warm:
             init = self._prev
-            fd = FrameData(X, conf, views, theta_prev=self._prev.theta)
+            fd = FrameData(X, conf, views, theta_prev=self._prev.theta, shape_prior=sp)
         else:
             tracking = "reacquired" if self._lost else "tracking"
             init = self._kama(X, conf, timings)
-            fd = FrameData(X, conf, views)
+            fd = FrameData(X, conf, views, shape_prior=sp)
         t1 = time.perf_counter()
         st, fk = self._solve(init, fd)
         if warm and self._rms(st, fk, X, conf) > REINIT_RMS_M:
-            st, fk = self._solve(self._kama(X, conf, timings), FrameData(X, conf, views))
+            fd = FrameData(X, conf, views, shape_prior=sp)
+            st, fk = self._solve(self._kama(X, conf, timings), fd)
         timings["refine"] = (time.perf_counter() - t1) * 1e3
         finite = np.isfinite(st.theta).all() and np.isfinite(st.trans).all()
         if not (finite and np.isfinite(st.scale)):
@@ -182,20 +206,20 @@ class StreamingFitter:
             st, fk = self._kama(X, conf, timings), None
         self._prev = st
         self._lost = False
-        self._update_shape(st)
+        self._update_shape(st, fd)
         timings["fit"] = (time.perf_counter() - t0) * 1e3
         return self._pose(kp, st, tracking, timings, fk)
 
-    def _update_shape(self, st: FitState) -> None:
-        if self._shape_fixed:
+    def _update_shape(self, st: FitState, fd: FrameData) -> None:
+        """The shape posterior after this frame: mean = the frame's betas (fitted with the
+        posterior so far as prior), precision += the frame's shape information."""
+        if self._shape_fixed or self.cfg.iters <= 0:
             return
-        self._shapes.append(st.betas.copy())
-        self._betas = st.betas
-        if len(self._shapes) >= SHAPE_FRAMES:
-            self._betas = np.median(np.array(self._shapes), axis=0)
+        self._shape_prec = self._shape_prec + self.refiner.shape_information(st, fd)
+        self._betas = st.betas.copy()
+        self._n_shape += 1
+        if self._n_shape >= self.shape_frames:
             self._shape_fixed = True
-            p = self._prev
-            self._prev = FitState(p.theta, self._betas.copy(), p.scale, p.trans)
 
     def _kama(self, X, conf, timings) -> FitState:
         t = time.perf_counter()

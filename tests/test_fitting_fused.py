@@ -187,3 +187,22 @@ def test_log_near_pi_matches_rotations():
             b = rotmat_to_rotvec(R)
             if ang < np.pi:
                 np.testing.assert_allclose(a, b, atol=1e-7)
+
+
+def test_shape_information_matches_reference(refs):
+    _, R = refs
+    ref = R[True]
+    rng = np.random.default_rng(41)
+    st, fd = _frame(ref, rng)
+    fd.shape_prior = (rng.normal(size=ref.nb), 3.0 * np.eye(ref.nb))
+    a = ref.shape_information(st, fd)
+    b = ref.shape_information_reference(st, fd)
+    np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-9 * np.abs(b).max())
+    assert np.linalg.eigvalsh(a).min() > -1e-6 * np.abs(a).max()
+    # the shape prior as given (mean, precision) enters the cost and its derivatives
+    x = ref.pack(st)
+    c, H, g = ref.evaluate(x, fd, st.betas)
+    c2, H2, g2, _, _ = _fused.evaluate(x, 2, *ref._fused_args(fd, st.betas))
+    assert c2 == pytest.approx(c, rel=1e-12)
+    np.testing.assert_allclose(H2, H, rtol=1e-10, atol=1e-10 * np.abs(H).max())
+    np.testing.assert_allclose(g2, g, rtol=1e-10, atol=1e-10 * np.abs(g).max())

@@ -151,3 +151,35 @@ def test_views_gate_2d_outliers(toy):
                      cameras=("c0",), uv_px=uv[None], uv_conf=np.ones((1, 26)))  # fmt: skip
     (v,) = views_for(kp, {"c0": cam})
     assert v.conf[9] == 0.0 and v.conf[10] == 1.0 and v.conf.sum() == 25.0
+
+
+def test_shape_prior_counts_once_per_person(toy):
+    """One person, one random shape, a motion: the running shape posterior lets the frames'
+    data outweigh the once-counted prior, so the shape comes closer to the truth than the
+    per-frame fit (prior counted on every frame) of the same frames."""
+    from mocapd.fitting.refine import FitState, FrameData
+
+    th, trans = _motion(12, seed=7)
+    betas = np.random.default_rng(7).normal(scale=1.0, size=10)
+    cfg = FittingConfig(iters=5, solver="lm")
+    f = StreamingFitter(toy, cfg, shape_frames=12)
+    ref = f.refiner
+    per_frame = []
+    for t in range(12):
+        xyz = toy.keypoints(th[t], betas, trans[t])[0]
+        p = f.fit(Keypoints3D(timestamp_ns=t, xyz_m=xyz, conf=np.ones(26)))
+        r = f.kama(xyz, np.ones(26))
+        s, _ = ref.solve_lm(FitState(r.pose_aa, np.zeros(10), r.scale, r.trans),
+                            FrameData(xyz, np.ones(26)), iters=5)  # fmt: skip
+        per_frame.append(s.betas)
+
+    def kp_err(b):  # what the shape does to the keypoints (the betas are weakly identifiable)
+        return np.abs(
+            toy.keypoints(th[6], b, trans[6])[0] - toy.keypoints(th[6], betas, trans[6])[0]
+        ).mean()
+
+    e_stream = kp_err(p.betas)
+    e_frame = kp_err(np.median(per_frame, axis=0))
+    assert e_stream < 0.9 * e_frame < 0.9 * kp_err(np.zeros(10))
+    # the posterior precision grew by the frames' information (beyond w_shape I)
+    assert np.linalg.eigvalsh(f.shape_precision).min() > cfg.w_shape
