@@ -15,7 +15,13 @@ Metrics (mm / degrees, mean over frames):
 - KP: the 26 model keypoints against the (noise-free) ground-truth keypoints;
 - PA: MPJPE-24 after a similarity Procrustes alignment;
 - MPVE: all vertices; ANG: geodesic error of the determined joints' global rotations.
-Times are per frame, CPU time of this thread (``time.thread_time``), p50 / p99 ms.
+Times are per frame, CPU time of this thread (``time.thread_time``), p50 / p99 ms. The
+SMPLify-style baseline (rest-pose start, 100 Adam iterations, the same losses) runs in the
+same process on the same compiled kernels as ours (the fused gradient-only evaluation:
+reverse-mode shape gradient, no J^T J), so the speed ratio compares algorithms, not
+implementations. The motions are "one person, random shape": a sequence keeps one shape
+(the streaming fitter's shape posterior and ``mocapd fit``'s one ``betas`` are measured on
+them). The last lines say which of the issue's targets are met.
 
 Run: ``python bench/fitting.py [--frames 60] [--body open|toy|PATH]``.
 """
@@ -185,10 +191,9 @@ def run(body, frames: int, seed: int, iters: int):
         be = be_rand if shaped else np.zeros_like(be_rand)
         kp_gt = np.stack([body.keypoints(th[i], be[i], tr[i])[0] for i in range(frames)])
         kp, conf = add_noise(kp_gt, noise, drop, rng)
-        res = {
-            k: []
-            for k in ("KAMA", f"KAMA+LM{iters}", "KAMA+LM20", "KAMA+Adam100", "SMPLify-Adam100")
-        }
+        names = ["KAMA", "KAMA+LM1", f"KAMA+LM{iters}", "KAMA+LM20", "KAMA+Adam100",
+                 "SMPLify-Adam100"]  # fmt: skip
+        res = {k: [] for k in dict.fromkeys(names)}
         tms = {k: [] for k in res}
         for i in range(frames):
             fd = FrameData(kp[i], conf[i])
@@ -197,6 +202,7 @@ def run(body, frames: int, seed: int, iters: int):
             res["KAMA"].append(init)
             tms["KAMA"].append(tk)
             for name, fn, kw in (
+                ("KAMA+LM1", ref.solve_lm, {"iters": 1}),
                 (f"KAMA+LM{iters}", ref.solve_lm, {"iters": iters}),
                 ("KAMA+LM20", ref.solve_lm, {"iters": 20}),
                 ("KAMA+Adam100", ref.solve_adam, {"iters": 100, "lr": 0.01}),
@@ -254,6 +260,24 @@ def run_streaming(body, n_seq: int, T: int, seed: int, iters: int):
             rows.append(
                 (f"motion, {noise} mm", name, m, np.percentile(tms, 50), np.percentile(tms, 99))
             )
+        # offline `mocapd fit`: two passes, one shape for the whole sequence
+        from mocapd.fitting.cli_fit import fit_sequence
+
+        ms, tms = [], []
+        for th, be, tr in seqs:
+            kp_gt = body.keypoints(th.reshape(T, 72), be, tr)
+            kp, conf = add_noise(kp_gt, noise, 0.0, rng)
+            out, t = timed(
+                fit_sequence, {"kp3d": kp, "conf": conf}, body, FittingConfig(iters=iters)
+            )
+            tms.append(t / T)
+            for i in range(5, T):
+                st = FitState(out["poses"][i].reshape(24, 3), out["betas"], out["scale"][i],
+                              out["trans"][i])  # fmt: skip
+                ms.append(metrics(body, (th[i], be[i], tr[i]), st, with_vertices=False))
+        m = {k: np.mean([x[k] for x in ms]) * (1 if k == "ang" else 1000) for k in ms[0]}
+        rows.append((f"motion, {noise} mm", "mocapd fit (2 passes)", m, np.percentile(tms, 50),
+                     np.percentile(tms, 99)))  # fmt: skip
     return rows
 
 
@@ -342,6 +366,43 @@ def print_table(rows):
               f"{m['pa']:4.1f} | {mpve} | {m['ang']:5.1f} | {p50:6.2f} | {p99:6.2f} |")  # fmt: skip
 
 
+def _yes(ok: bool) -> str:
+    return "MET" if ok else "NOT MET"
+
+
+def report_targets(by: dict, iters: int, stream: bool) -> None:
+    """The issue's targets against this run's table."""
+    lm = f"KAMA+LM{iters}"
+    base = by[("20 mm", "SMPLify-Adam100")]
+    k20 = by[("20 mm", "KAMA")]
+    print()
+    print("targets (20 mm noise unless noted; baseline = SMPLify-Adam100, same run, same kernels):")
+    kp = [
+        ("cold, mean shape", by[("0 mm, mean shape", lm)]),
+        ("cold, random shape", by[("0 mm", lm)]),
+    ]
+    if stream:
+        kp += [("one person motion, stream", by[("motion, 0 mm", f"stream LM{iters}")]),
+               ("one person motion, mocapd fit", by[("motion, 0 mm", "mocapd fit (2 passes)")])]  # fmt: skip
+    for label, r in kp:
+        print(f"  exact keypoints <= 2 mm (KP), {label} {r[1]}: {r[2]['kp']:.2f} mm -> "
+              f"{_yes(r[2]['kp'] <= 2.0)}")  # fmt: skip
+    for name in ("KAMA+LM1", lm):
+        r = by[("20 mm", name)]
+        gain = 1 - r[2]["mpjpe"] / k20[2]["mpjpe"]
+        print(f"  refinement >= 15% better than KAMA alone (MPJPE-24), {name}: {100 * gain:+.0f}% -> "
+              f"{_yes(gain >= 0.15)}")  # fmt: skip
+    cand = [("cold " + n, by[("20 mm", n)], base) for n in ("KAMA", "KAMA+LM1", lm)]
+    if stream:
+        cand.append(("streaming", by[("motion, 20 mm", f"stream LM{iters}")], base))
+    for label, r, b in cand:
+        ratio = b[3] / r[3]
+        ok_err = r[2]["mpjpe"] <= b[2]["mpjpe"]
+        print(f"  {label}: p50 {r[3]:.3f} ms (<= 1 ms: {_yes(r[3] <= 1.0)}); baseline p50 {b[3]:.3f} ms "
+              f"-> {ratio:.1f}x (>= 30x: {_yes(ratio >= 30)}) at MPJPE-24 {r[2]['mpjpe']:.1f} vs "
+              f"{b[2]['mpjpe']:.1f} mm (equal or better: {_yes(ok_err)})")  # fmt: skip
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=60, help="random-pose frames per noise level")
@@ -368,23 +429,7 @@ def main(argv=None) -> int:
         rows += run_streaming(body, 3, 40, a.seed, iters)
     print_table(rows)
     by = {(r[0], r[1]): r for r in rows}
-    k0 = by[("0 mm", "KAMA")]
-    l0 = by[("0 mm", f"KAMA+LM{iters}")]
-    m0 = by[("0 mm, mean shape", f"KAMA+LM{iters}")]
-    m20 = by[("0 mm, mean shape", "KAMA+LM20")]
-    k20 = by[("20 mm", "KAMA")]
-    l20 = by[("20 mm", f"KAMA+LM{iters}")]
-    b20 = by[("20 mm", "SMPLify-Adam100")]
-    gain = 1 - l20[2]["mpjpe"] / k20[2]["mpjpe"]
-    print()
-    print(f"exact keypoints, KAMA+LM{iters}: MPJPE-24 {l0[2]['mpjpe']:.1f} mm, MPJPE-det {l0[2]['det']:.1f} mm, "
-          f"KP {l0[2]['kp']:.2f} mm (target <= 2 mm); mean shape: MPJPE-det {m0[2]['det']:.1f} mm, "
-          f"KP {m0[2]['kp']:.2f} mm (LM20: {m20[2]['det']:.1f} / {m20[2]['kp']:.2f} mm)")  # fmt: skip
-    print(f"20 mm noise: refinement vs KAMA alone MPJPE-24 {100 * gain:+.0f}% (target >= 15%); "
-          f"MPJPE-det {100 * (1 - l20[2]['det'] / k20[2]['det']):+.0f}%")  # fmt: skip
-    print(f"KAMA+LM{iters} p50 {l20[3]:.2f} ms (target <= 1 ms); SMPLify-style baseline p50 {b20[3]:.2f} ms "
-          f"-> {b20[3] / l20[3]:.0f}x faster (target >= 30x) at MPJPE-24 {l20[2]['mpjpe']:.1f} vs "
-          f"{b20[2]['mpjpe']:.1f} mm; exact KAMA alone KP {k0[2]['kp']:.1f} mm")  # fmt: skip
+    report_targets(by, iters, not a.no_stream)
     if a.real:
         run_real(body, a.real)
     return 0
