@@ -142,6 +142,145 @@ _STAGES: tuple[tuple[int, ...], ...] = (
 
 
 # --- building blocks -----------------------------------------------------------
+@njit
+def _mm3(A, B):
+    """3x3 @ 3x3 in plain loops (numba's ``@`` calls BLAS: ~1 us per tiny product)."""
+    C = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            C[r, c] = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
+    return C
+
+
+@njit
+def _mtm3(A, B):
+    """A^T @ B for 3x3."""
+    C = np.empty((3, 3))
+    for r in range(3):
+        for c in range(3):
+            C[r, c] = A[0, r] * B[0, c] + A[1, r] * B[1, c] + A[2, r] * B[2, c]
+    return C
+
+
+@njit
+def _mv3(A, v):
+    return np.array([A[0, 0] * v[0] + A[0, 1] * v[1] + A[0, 2] * v[2],
+                     A[1, 0] * v[0] + A[1, 1] * v[1] + A[1, 2] * v[2],
+                     A[2, 0] * v[0] + A[2, 1] * v[1] + A[2, 2] * v[2]])  # fmt: skip
+
+
+@njit
+def _mtv3(A, v):
+    return np.array([A[0, 0] * v[0] + A[1, 0] * v[1] + A[2, 0] * v[2],
+                     A[0, 1] * v[0] + A[1, 1] * v[1] + A[2, 1] * v[2],
+                     A[0, 2] * v[0] + A[1, 2] * v[1] + A[2, 2] * v[2]])  # fmt: skip
+
+
+@njit
+def _wsum(w, P):
+    """w (n,) @ P (n, 3) in loops."""
+    out = np.zeros(3)
+    for i in range(w.shape[0]):
+        if w[i] != 0.0:
+            for c in range(3):
+                out[c] += w[i] * P[i, c]
+    return out
+
+
+@njit
+def _det3(A):
+    return (A[0, 0] * (A[1, 1] * A[2, 2] - A[1, 2] * A[2, 1])
+            - A[0, 1] * (A[1, 0] * A[2, 2] - A[1, 2] * A[2, 0])
+            + A[0, 2] * (A[1, 0] * A[2, 1] - A[1, 1] * A[2, 0]))  # fmt: skip
+
+
+@njit
+def _kabsch3(a, b, w):
+    """Weighted Kabsch of one point set (N, 3), (N, 3), (N,) for the fused KAMA:
+    -> (R, rank). The 3x3 cross-covariance's SVD by one-sided (Hestenes) Jacobi in plain
+    loops instead of LAPACK (whose call costs ~3 us): singular values to ~1e-16 of the largest,
+    so the rank test (> 1e-9 of the largest) is the same; R = V diag(1, 1, d) U^T as in
+    :func:`_kabsch_kernel` (U's third column u0 x u1). R is only meaningful for rank >= 2
+    (identity otherwise)."""
+    N = w.shape[0]
+    ws = 0.0
+    for i in range(N):
+        ws += w[i]
+    if not ws > 0:
+        return np.eye(3), 0
+    ca = np.zeros(3)
+    cb = np.zeros(3)
+    for i in range(N):
+        wn = w[i] / ws
+        for c in range(3):
+            ca[c] += wn * a[i, c]
+            cb[c] += wn * b[i, c]
+    A = np.zeros((3, 3))  # H = sum w (a - ca)(b - cb)^T; its columns are orthogonalised
+    for i in range(N):
+        wn = w[i] / ws
+        if wn == 0.0:
+            continue
+        for r in range(3):
+            ar = wn * (a[i, r] - ca[r])
+            for c in range(3):
+                A[r, c] += ar * (b[i, c] - cb[c])
+    V = np.eye(3)
+    for _sweep in range(12):
+        rot = False
+        for p in range(2):
+            for q in range(p + 1, 3):
+                al = A[0, p] ** 2 + A[1, p] ** 2 + A[2, p] ** 2
+                be = A[0, q] ** 2 + A[1, q] ** 2 + A[2, q] ** 2
+                ga = A[0, p] * A[0, q] + A[1, p] * A[1, q] + A[2, p] * A[2, q]
+                if abs(ga) <= 1e-17 * np.sqrt(al * be) or ga == 0.0:
+                    continue
+                rot = True
+                ze = (be - al) / (2.0 * ga)
+                t = (1.0 if ze >= 0 else -1.0) / (abs(ze) + np.sqrt(1.0 + ze * ze))
+                cs = 1.0 / np.sqrt(1.0 + t * t)
+                sn = cs * t
+                for r in range(3):
+                    x, y = A[r, p], A[r, q]
+                    A[r, p] = cs * x - sn * y
+                    A[r, q] = sn * x + cs * y
+                    x, y = V[r, p], V[r, q]
+                    V[r, p] = cs * x - sn * y
+                    V[r, q] = sn * x + cs * y
+        if not rot:
+            break
+    S = np.empty(3)
+    for c in range(3):
+        S[c] = np.sqrt(A[0, c] ** 2 + A[1, c] ** 2 + A[2, c] ** 2)
+    o = np.argsort(-S)
+    s0 = S[o[0]]
+    rank = 0
+    if s0 > 1e-18:
+        thr = 1e-9 * s0
+        rank = (S[0] > thr) + (S[1] > thr) + (S[2] > thr)
+    if rank < 2:
+        return np.eye(3), rank
+    # H V = A (orthogonal columns): H = U S V^T with U = A's columns normalised (the third
+    # u0 x u1: a proper rotation), V the accumulated rotations; R = V diag(1, 1, d) U^T with
+    # d = det(V) det(U) (= the reference's sign(det(V U^T)))
+    U = np.empty((3, 3))
+    Vs = np.empty((3, 3))
+    for k in range(3):
+        c = o[k]
+        for r in range(3):
+            Vs[r, k] = V[r, c]
+            if k < 2:
+                U[r, k] = A[r, c] / S[c]
+    U[0, 2] = U[1, 0] * U[2, 1] - U[2, 0] * U[1, 1]
+    U[1, 2] = U[2, 0] * U[0, 1] - U[0, 0] * U[2, 1]
+    U[2, 2] = U[0, 0] * U[1, 1] - U[1, 0] * U[0, 1]
+    d = 1.0 if _det3(U) * _det3(Vs) > 0 else -1.0
+    R = np.empty((3, 3))
+    for r in range(3):
+        for c2 in range(3):
+            R[r, c2] = Vs[r, 0] * U[c2, 0] + Vs[r, 1] * U[c2, 1] + d * Vs[r, 2] * U[c2, 2]
+    return R, rank
+
+
 def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, int]:
     """Weighted Kabsch: rotation R minimising sum_i w_i |R (a_i - a_c) - (b_i - b_c)|^2.
 
@@ -194,12 +333,12 @@ def _kabsch_kernel(a, b, w):
         U, S, Vt = np.linalg.svd(H)
         V = Vt.T.copy()
         Ut = U.T.copy()
-        d = np.sign(np.linalg.det(V @ Ut))
+        d = np.sign(_det3(_mm3(V, Ut)))
         if d == 0:
             d = 1.0
         for r in range(3):
             V[r, 2] *= d
-        R[m] = V @ Ut
+        R[m] = _mm3(V, Ut)
         s0 = S[0]
         if s0 > 1e-18:
             thr = 1e-9 * max(s0, 1e-300)
@@ -603,7 +742,7 @@ def _hinge_apply(dr, Gp, L, d2, r, h, s_lo, s_hi):
         nu = np.sqrt(dr[i, 0] ** 2 + dr[i, 1] ** 2 + dr[i, 2] ** 2)
         nd = max(np.sqrt(d2[i, 0] ** 2 + d2[i, 1] ** 2 + d2[i, 2] ** 2), 1e-18)
         nr = max(np.sqrt(r[i, 0] ** 2 + r[i, 1] ** 2 + r[i, 2] ** 2), 1e-18)
-        Gsw = Gp[i] @ L[i]
+        Gsw = _mm3(Gp[i], L[i])
         for c in range(3):
             u[i, c] = dr[i, c] / nu
             rr[i, c] = r[i, c] / nr
@@ -621,7 +760,7 @@ def _hinge_apply(dr, Gp, L, d2, r, h, s_lo, s_hi):
     E = _exp_jr_kernel(u * tau.reshape(n, 1), False)[0]
     Lt = np.empty((n, 3, 3))
     for i in range(n):
-        Lt[i] = L[i] @ E[i]
+        Lt[i] = _mm3(L[i], E[i])
     out, near = _log_kernel(Lt)
     return Lt, out, near, True
 
@@ -766,9 +905,9 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
             w_[0, i] = kab_w[r, i] * c[kk]
             a_[0, i] = Xbar[kk]
             b_[0, i] = X[kk]
-        R1, rank = _kabsch_kernel(a_, b_, w_)
-        Rk[r] = R1[0]
-        okk[r] = rank[0] >= 2
+        R1, rank = _kabsch3(a_[0], b_[0], w_[0])
+        Rk[r] = R1
+        okk[r] = rank >= 2
         if not okk[r]:  # one vector: first -> farthest confident point
             first = -1
             best = -1
@@ -805,7 +944,7 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
             kk = fill_idx[r, i]
             if kk < 0 or c[kk] > 0:
                 continue
-            Xf[kk] = mu / ws + Rk[r] @ (Xbar[kk] - mub / ws)
+            Xf[kk] = mu / ws + _mv3(Rk[r], Xbar[kk] - mub / ws)
             cl[kk] = 1e-3
     G = np.empty((24, 3, 3))
     aa = np.zeros((24, 3))
@@ -826,13 +965,13 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
     Ls = np.eye(3)
     rel = np.zeros(3)
     if okt and ok0:
-        rel = _log_one(G[0].T @ Rk[r_t]) / split.shape[0]
+        rel = _log_one(_mtm3(G[0], Rk[r_t])) / split.shape[0]
         Ls = _exp_jr_kernel(rel.reshape(1, 3), False)[0][0]
         for j in split:
             det[j] = True
     for j in split:
         aa[j] = rel
-        G[j] = G[parents[j]] @ Ls
+        G[j] = _mm3(G[parents[j]], Ls)
     kab_local = np.zeros(24, dtype=np.bool_)
     for st in range(stage_kab.shape[0]):
         for n in range(oc_joint.shape[0]):
@@ -854,12 +993,12 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
                     break
             if row < 0:
                 continue
-            d_obs = alt_diff[row] @ Xf
-            d_rest = alt_diff[row] @ Xbar
+            d_obs = _wsum(alt_diff[row], Xf)
+            d_rest = _wsum(alt_diff[row], Xbar)
             good = (d_obs**2).sum() > 1e-12
             Gp = G[parents[j]].copy()
             if good:
-                t_loc = Gp.T @ d_obs
+                t_loc = _mtv3(Gp, d_obs)
                 L, av = _swing_one(d_rest, t_loc)
                 mid, end = hinge[n, 0], hinge[n, 1]
                 if use_hinge and mid >= 0 and c[mid] > 0 and c[end] > 0:
@@ -874,7 +1013,7 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
             else:
                 L = np.eye(3)
                 av = np.zeros(3)
-            G[j] = Gp @ L
+            G[j] = _mm3(Gp, L)
             aa[j] = av
             det[j] = good
         for jk in range(stage_kab.shape[1]):
@@ -889,7 +1028,7 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
     aa[0] = _log_one(G[0])
     for j in range(1, 24):
         if kab_local[j]:
-            aa[j] = _log_one(G[parents[j]].T @ G[j])
+            aa[j] = _log_one(_mtm3(G[parents[j]], G[j]))
     # Procrustes scale and translation on the articulated model's keypoints
     kp = _fk_kernel(aa, o, q, parents, order, j_idx, kp_idx, cpair, p_pose, dO, dq, 26, False,
                     False)[3]  # fmt: skip
@@ -897,8 +1036,8 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
     s = 1.0
     t = np.zeros(3)
     if ws > 0:
-        mu_m = (c @ kp) / ws
-        mu_o = (c @ X) / ws
+        mu_m = _wsum(c, kp) / ws
+        mu_o = _wsum(c, X) / ws
         if (c > 0).sum() < 2:
             t = mu_o - mu_m
         else:

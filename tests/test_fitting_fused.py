@@ -206,3 +206,27 @@ def test_shape_information_matches_reference(refs):
     assert c2 == pytest.approx(c, rel=1e-12)
     np.testing.assert_allclose(H2, H, rtol=1e-10, atol=1e-10 * np.abs(H).max())
     np.testing.assert_allclose(g2, g, rtol=1e-10, atol=1e-10 * np.abs(g).max())
+
+
+def test_jacobi_kabsch_matches_lapack_kabsch():
+    from mocapd.fitting.kama import _kabsch3, kabsch
+    from mocapd.fitting.rotations import rotvec_to_rotmat
+
+    rng = np.random.default_rng(9)
+    for i in range(200):
+        n = int(rng.integers(2, 7))
+        a = rng.normal(size=(n, 3))
+        if i % 4 == 1:  # collinear: rank 1
+            a = np.outer(rng.normal(size=n), rng.normal(size=3))
+        if i % 4 == 2:  # planar: rank 2
+            a[:, 2] = 0.0
+        R0 = rotvec_to_rotmat(rng.normal(size=3))
+        b = a @ R0.T + rng.normal(size=3) + rng.normal(scale=0.01 * (i % 3), size=(n, 3))
+        w = rng.uniform(0.0, 1.0, n) * (rng.uniform(size=n) > 0.2)
+        R1, r1 = kabsch(a, b, w)
+        R2, r2 = _kabsch3(a, b, w)
+        assert r1 == r2, i
+        if r1 >= 2:
+            np.testing.assert_allclose(R2, R1, atol=1e-9, err_msg=str(i))
+            np.testing.assert_allclose(R2 @ R2.T, np.eye(3), atol=1e-12)
+            assert np.linalg.det(R2) > 0
