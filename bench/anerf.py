@@ -10,9 +10,13 @@ the truth plus noise like the realtime path's (per-joint rotation jitter plus
 a slowly varying per-joint bias, and root translation error); refined poses are scored by PA-MPJPE (24 SMPL joints,
 Procrustes with scale per frame) against the truth. Goal: >= 10 % lower.
 
-Demo: the Pose2Sim demo recorded through the realtime path (``mocapd demo
---multiview``), refined on three views; the refined keypoints are projected
-into the fourth (held-out) view and compared with that view's 2D keypoints.
+Demo: the Pose2Sim demo recorded through the realtime path from three views
+only (``mocapd demo --views cam01,cam02,cam03``), refined on those three; the
+refined keypoints are projected into the fourth view, cam04, which neither the
+realtime path nor the refinement saw, and compared with its own 2D keypoints
+(perception over cam04 alone, ``--views cam04``; confidence > 0.5, same
+timestamps). Reported: mean and median pixel error before, after, and with the
+priors alone (same schedule, photometric term off).
 
 Writes ``out/bench_anerf/<preset>/results.json`` and prints a table.
 """
@@ -35,7 +39,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PRESETS = {
     "cpu": {
         "synthetic": {"frames": 6, "size": 64, "views": [1, 3], "iters": 500},
-        "demo": {"frames": 24, "max_side": 256, "iters": 1000, "train": {"pose_start": 500}},
+        # 100 frames of the demo at 60 fps, every 4th (25 poses, 15 fps apart)
+        "demo": {"frames": 25, "stride": 4, "max_side": 256, "iters": 1000,
+                 "train": {"pose_start": 500, "pose_lr": 4e-3, "pose_step_every": 20, "trans_lr": 5e-4,
+                           "w_anchor": 100.0, "render_every": 500}},
         "train": {"n_rays": 256, "n_coarse": 24, "n_fine": 8, "pose_start": 250, "render_every": 250, "ckpt_every": 100},
     },
     "gpu": {
@@ -159,33 +166,92 @@ def run_synthetic(preset: str, out: Path, device: str) -> list[dict]:
 
 
 # ------------------------------------------------------------------ demo
-def demo_recording(out: Path, frames: int) -> Path:
-    """The Pose2Sim demo through the realtime path (mocapd demo --multiview), cached in out/."""
-    rec = out / "demo_rt" / "demo.mcap"
+DEMO_VIEWS = ("cam01", "cam02", "cam03", "cam04")
+HELD_OUT = "cam04"
+
+
+def _demo(views: list[str], folder: Path, frames: int) -> Path:
+    rec = folder / "demo.mcap"
     if not rec.exists():
-        subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "demo", "--multiview", "--out",
-                        str(rec.parent), "--no-preview", "--no-video", "--max-frames", str(frames)], check=True)
+        subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "demo", "--views", ",".join(views), "--out",
+                        str(folder), "--no-preview", "--no-video", "--max-frames", str(frames)], check=True)
     return rec
 
 
-def run_demo(preset: str, out: Path, device: str, recording: Path | None = None) -> dict:
+def demo_recordings(out: Path, frames: int, held: str = HELD_OUT) -> tuple[Path, Path]:
+    """(realtime recording of the refinement views, recording of the held-out view alone), cached in out/.
+
+    The held-out view is kept out of the realtime path too (``mocapd demo --views``
+    with the other three), so the initial poses never saw it; its 2D keypoints
+    come from a second run of perception over that view alone (``--views cam04``),
+    so they depend on its own frames only."""
+    train = [v for v in DEMO_VIEWS if v != held]
+    rt = _demo(train, out / f"demo_rt_{'_'.join(train)}", frames)
+    ho = _demo([held], out / f"demo_heldout_{held}", frames)
+    return rt, ho
+
+
+class HeldOutView:
+    """2D keypoints of the held-out view and its camera (adapted to its frames as the
+    realtime path adapts it); scores poses by reprojection."""
+
+    def __init__(self, recording: Path, name: str = HELD_OUT, conf: float = 0.5, tol_ms: float = 5.0):
+        from mocapd.drivers.recording import read_recording
+
+        rec = read_recording(recording)
+        frames = rec.frames.get(name) or []
+        cam = rec.calibration[name]
+        if frames and frames[0].size_wh != cam.size_wh:
+            cam = cam.for_image_size(frames[0].size_wh)
+        self.cam, self.name, self.conf, self.tol_ns = cam, name, conf, tol_ms * 1e6
+        self.kps = {k.timestamp_ns: k for k in rec.keypoints.get(name, [])}
+        self.ts = np.array(sorted(self.kps), np.int64)
+        if not self.ts.size:
+            raise RuntimeError(f"{recording}: no 2D keypoints of {name}")
+
+    def errors(self, body, timestamps_ns, pose_aa, betas, trans, scale) -> np.ndarray:
+        """(F, 26) pixel distance of the body's keypoints to the 2D keypoints with
+        confidence > conf (NaN elsewhere and in frames with no keypoints within tol)."""
+        out = np.full((len(timestamps_ns), 26), np.nan)
+        for f, t in enumerate(timestamps_ns):
+            i = int(np.argmin(np.abs(self.ts - int(t))))
+            if abs(int(self.ts[i]) - int(t)) > self.tol_ns:
+                continue
+            kp = self.kps[int(self.ts[i])]
+            X = body.keypoints(np.asarray(pose_aa[f]).reshape(72), betas[f], np.asarray(trans[f])[None], scale[f])[0]
+            ok = kp.conf > self.conf
+            out[f, ok] = np.linalg.norm(self.cam.project(X)[ok] - kp.uv_px[ok], axis=-1)
+        return out
+
+
+def _stats(e: np.ndarray) -> dict:
+    v = e[np.isfinite(e)]
+    return {"mean": float(v.mean()), "median": float(np.median(v)), "n": int(v.size)}
+
+
+def run_demo(preset: str, out: Path, device: str, recording: Path | None = None,
+             heldout: Path | None = None, seed: int = 0) -> dict:
     from mocapd.daemon.config import RefineConfig
-    from mocapd.drivers.recording import read_recording
     from mocapd.fitting import load_body_model
     from mocapd.fitting.anerf.job import scene_from_recording
     from mocapd.fitting.anerf.trainer import ANeRFTrainer, settings_from_config
 
     P = PRESETS[preset]
-    rec_path = recording or demo_recording(out, P["demo"]["frames"])
-    rec = read_recording(rec_path)
-    names = rec.cameras
-    held = names[-1]
+    D = P["demo"]
+    if recording is None or heldout is None:
+        rt, ho = demo_recordings(out, D["frames"] * D.get("stride", 1))
+        recording, heldout = recording or rt, heldout or ho
+    view = HeldOutView(heldout)
     body = load_body_model("open")
     cfg = RefineConfig(preset=preset, device=device)
-    train = dict(P["train"], **P["demo"].get("train", {}))
-    s, max_side = settings_from_config(cfg, **train, iters=P["demo"]["iters"], max_side=P["demo"]["max_side"])
-    scene = scene_from_recording(rec_path, cfg, max_side, body=body, max_frames=P["demo"]["frames"],
-                                 cameras=[n for n in names if n != held])
+    train = dict(P["train"], **D.get("train", {}), seed=seed)
+    s, max_side = settings_from_config(cfg, **train, iters=D["iters"], max_side=D["max_side"])
+    scene = scene_from_recording(recording, cfg, max_side, body=body, max_frames=D["frames"],
+                                 stride=D.get("stride", 1), cameras=[n for n in DEMO_VIEWS if n != view.name])
+
+    def score(pose_aa, trans):
+        return view.errors(body, scene.timestamps_ns, pose_aa, scene.betas, trans, scene.scale)
+
     d = out / "demo"
     for f in d.glob("checkpoint.pt"):
         f.unlink()
@@ -194,37 +260,26 @@ def run_demo(preset: str, out: Path, device: str, recording: Path | None = None)
     rep = tr.train(show_progress=sys.stderr.isatty())
     dt = time.perf_counter() - t0
     r = tr.refined()
-    cam = rec.calibration[held]
-    kps = {k.timestamp_ns: k for k in rec.keypoints.get(held, [])}
-    kts = np.array(sorted(kps))
-
-    def reproj(pose_aa, trans):
-        errs = []
-        for f in range(scene.n_frames):
-            t = scene.timestamps_ns[f]
-            i = int(np.argmin(np.abs(kts - t)))
-            if abs(int(kts[i]) - int(t)) > 20e6:
-                continue
-            kp = kps[int(kts[i])]
-            X = body.keypoints(pose_aa[f].reshape(72), scene.betas[f], trans[f][None], scene.scale[f])[0]
-            uv = cam.project(X)
-            ok = kp.conf > 0.5
-            errs.append(np.linalg.norm(uv[ok] - kp.uv_px[ok], axis=-1))
-        e = np.concatenate(errs)
-        return float(np.mean(e)), float(np.median(e))
-
-    b_mean, b_med = reproj(scene.pose_aa, scene.trans)
-    a_mean, a_med = reproj(r["pose_aa"], r["trans"])
+    e0, e1 = score(scene.pose_aa, scene.trans), score(r["pose_aa"], r["trans"])
     ab = ANeRFTrainer(scene, replace(s, w_photo=0.0, pose_gate_psnr=-1e9, render_every=0), out / "demo_priors_only",
                       device=device)
+    for f in ab.out.glob("checkpoint.pt"):
+        f.unlink()
     while ab.step < s.iters:
         ab.train_step()
     rp = ab.refined()
-    p_mean, _ = reproj(rp["pose_aa"], rp["trans"])
-    row = {"case": f"Pose2Sim demo, held-out {held}", "frames": scene.n_frames, "size": scene.hw,
-           "iters": s.iters, "time_s": dt, "psnr_box_db": rep["psnr_box_db"],
-           "heldout_px_before": b_mean, "heldout_px_after": a_mean,
-           "heldout_px_priors_only": p_mean, "heldout_median_px_before": b_med, "heldout_median_px_after": a_med,
+    e2 = score(rp["pose_aa"], rp["trans"])
+    b, a, p = _stats(e0), _stats(e1), _stats(e2)
+    # per frame: does the refinement help in most frames, or only on average?
+    fb, fa = np.nanmean(e0, 1), np.nanmean(e1, 1)
+    row = {"case": f"Pose2Sim demo, held-out {view.name}", "seed": seed, "frames": scene.n_frames,
+           "stride": D.get("stride", 1),
+           "views": [c.name for c in scene.cameras], "size": scene.hw, "iters": s.iters, "time_s": dt,
+           "psnr_box_db": rep["psnr_box_db"], "psnr_background_db": tr.bg_psnr,
+           "heldout_px_before": b["mean"], "heldout_px_after": a["mean"], "heldout_px_priors_only": p["mean"],
+           "heldout_median_px_before": b["median"], "heldout_median_px_after": a["median"],
+           "heldout_median_px_priors_only": p["median"], "heldout_keypoints": b["n"],
+           "frames_improved": int((fa < fb).sum()),
            "pose_change_mm": rep["pose_change"]["mean_joint_mm"], "pose_active_from": rep["pose_active_from"]}
     print(json.dumps(row), flush=True)
     return row
@@ -236,7 +291,10 @@ def main(argv=None) -> int:
     ap.add_argument("--only", choices=("synthetic", "demo"), default=None)
     ap.add_argument("--device", default="auto")
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_anerf"))
-    ap.add_argument("--demo-recording", default=None, help="use this realtime recording of the demo")
+    ap.add_argument("--demo-recording", default=None,
+                    help="use this realtime recording of the demo (made without the held-out view)")
+    ap.add_argument("--seed", type=int, default=0, help="training seed of the demo case (rays, noise, network)")
+    ap.add_argument("--heldout-recording", default=None, help="use this recording of the held-out view's keypoints")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     import torch
@@ -253,7 +311,8 @@ def main(argv=None) -> int:
     if args.only in (None, "synthetic"):
         rows += run_synthetic(args.preset, out, dev)
     if args.only in (None, "demo"):
-        rows.append(run_demo(args.preset, out, dev, Path(args.demo_recording) if args.demo_recording else None))
+        rows.append(run_demo(args.preset, out, dev, Path(args.demo_recording) if args.demo_recording else None,
+                             Path(args.heldout_recording) if args.heldout_recording else None, args.seed))
     res = {"preset": args.preset, "device": dev, "total_s": time.perf_counter() - t0, "rows": rows}
     (out / "results.json").write_text(json.dumps(res, indent=2))
     print(f"\nA-NeRF bench ({args.preset}, {dev}, {res['total_s']:.0f} s)")
@@ -263,8 +322,11 @@ def main(argv=None) -> int:
                   f"({r['gain_pct']:+.1f} %; priors alone {r['pa_mpjpe_priors_only_mm']:.1f}), "
                   f"PSNR {r['psnr_box_db']:.1f} dB, {r['time_s']:.0f} s")
         else:
-            print(f"  {r['case']:<34} held-out reprojection {r['heldout_px_before']:6.1f} -> "
-                  f"{r['heldout_px_after']:6.1f} px (priors alone {r['heldout_px_priors_only']:.1f}), PSNR {r['psnr_box_db']:.1f} dB, {r['time_s']:.0f} s")
+            print(f"  {r['case']:<34} held-out reprojection mean {r['heldout_px_before']:5.1f} -> "
+                  f"{r['heldout_px_after']:5.1f} px (priors alone {r['heldout_px_priors_only']:.1f}), median "
+                  f"{r['heldout_median_px_before']:5.1f} -> {r['heldout_median_px_after']:5.1f} px (priors alone "
+                  f"{r['heldout_median_px_priors_only']:.1f}), {r['frames_improved']}/{r['frames']} frames better, "
+                  f"PSNR {r['psnr_box_db']:.1f} dB (background {r['psnr_background_db']:.1f}), {r['time_s']:.0f} s")
     return 0
 
 

@@ -299,6 +299,7 @@ class RefineConfig(Section):
     pose_eps: float = Field(0.01, ge=0, description="tolerance of the pose regulariser")
     w_pose_reg: float = Field(2.0, ge=0, description="weight of the pose regulariser")
     w_smooth: float = Field(0.05, ge=0, description="weight of the acceleration prior")
+    w_anchor: float | None = Field(None, ge=0, description="weight pinning the change all frames share (per joint, and the root translation) to the realtime estimate: not in A-NeRF; the photometric term cannot see it (unset = preset's)")
     tau_decade_steps: float = Field(250000.0, gt=0, description="tau grows tenfold every this many steps")
     arch: Literal["paper", "small", "tiny"] | None = Field(None, description="NeRF MLP: paper (8x256), small (4x128), tiny (3x64); unset = preset's")
     n_rays: int | None = Field(None, gt=0, description="rays per step (unset = preset's)")

@@ -15,7 +15,7 @@ from mocapd.fitting.anerf.fk import (  # noqa: E402
     rotmat_to_rotvec_np,
     rotvec_to_rotmat_np,
 )
-from mocapd.fitting.anerf.losses import acceleration_prior, pose_regulariser  # noqa: E402
+from mocapd.fitting.anerf.losses import acceleration_prior, gauge_anchor, pose_regulariser  # noqa: E402
 from mocapd.fitting.anerf.network import ANeRFMLP  # noqa: E402
 from mocapd.fitting.anerf.render import (  # noqa: E402
     cylinder_near_far,
@@ -197,6 +197,13 @@ def test_losses():
                 d[i, j] = 1e-3
                 num[i, j] = (acceleration_prior(x + d) - acceleration_prior(x - d)) / 2e-3
     assert torch.allclose(x.grad, num, atol=1e-3)
+    # the anchor sees only the change every frame shares, root and translation included
+    r6 = torch.zeros(4, 24, 6)
+    t0 = torch.zeros(4, 3)
+    wiggle = torch.tensor([1.0, -1.0, 1.0, -1.0])[:, None, None] * torch.ones(4, 24, 6) * 0.1
+    assert float(gauge_anchor(r6 + wiggle, r6, t0 + wiggle[:, 0, :3], t0)) < 1e-12
+    assert abs(float(gauge_anchor(r6 + 0.1, r6, t0, t0)) - 24 * 6 * 0.01) < 1e-6
+    assert abs(float(gauge_anchor(r6, r6, t0 + 0.2, t0)) - 3 * 0.04) < 1e-6
 
 
 def test_background_excludes_a_person_who_stands_still():

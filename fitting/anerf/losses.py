@@ -19,6 +19,22 @@ def pose_regulariser(rot6d: torch.Tensor, rot6d_init: torch.Tensor, eps: float =
     return torch.clamp(d2 - eps, min=0.0).sum(-1).mean()
 
 
+def gauge_anchor(rot6d: torch.Tensor, rot6d_init: torch.Tensor, trans: torch.Tensor,
+                 trans_init: torch.Tensor) -> torch.Tensor:
+    """‖mean over frames of the change‖² per joint (6D, root included) and of the root translation.
+
+    Not in A-NeRF. The body model is learnt in the joints' frames, so a change
+    that every frame shares (all frames' elbow turned by the same angle, the
+    whole sequence shifted) is invisible to the photometric term: the model
+    moves with the skeleton. Inside the regulariser's tolerance ε (and always for
+    the root, which it excludes) such a shared change drifts freely. This term
+    pins only that shared part to the realtime estimate; per-frame corrections
+    (what the photometric term can see) are untouched."""
+    d = (rot6d - rot6d_init).mean(0)  # (J, 6)
+    dt = (trans - trans_init).mean(0)  # (3,)
+    return (d ** 2).sum() + (dt ** 2).sum()
+
+
 def acceleration_prior(x: torch.Tensor, detach_neighbours: bool = False) -> torch.Tensor:
     """‖x_{k+1} − 2 x_k + x_{k−1}‖² over consecutive frames, mean over frames.
 

@@ -36,7 +36,13 @@ from mocapd.fitting.anerf.fk import (
     rotmat_to_rotvec_np,
     rotvec_to_rotmat_np,
 )
-from mocapd.fitting.anerf.losses import acceleration_prior, photometric_l1, pose_regulariser, psnr
+from mocapd.fitting.anerf.losses import (
+    acceleration_prior,
+    gauge_anchor,
+    photometric_l1,
+    pose_regulariser,
+    psnr,
+)
 from mocapd.fitting.anerf.network import ANeRFMLP
 from mocapd.fitting.anerf.render import (
     cylinder_near_far,
@@ -83,6 +89,7 @@ class TrainSettings:
     pose_eps: float = 0.01
     w_pose_reg: float = 2.0
     w_smooth: float = 0.05
+    w_anchor: float = 0.0
     mask_dilate_px: int = 4
     cylinder_margin_m: float = 0.25
     ckpt_every: int = 100
@@ -286,6 +293,8 @@ class ANeRFTrainer:
             reg = pose_regulariser(self.rot6d, self.rot6d_init, s.pose_eps)
             smooth = acceleration_prior(self.rot6d) + acceleration_prior(J)
             loss = loss + s.w_pose_reg * reg + s.w_smooth * smooth
+            if s.w_anchor > 0:
+                loss = loss + s.w_anchor * gauge_anchor(self.rot6d, self.rot6d_init, self.trans, self.trans_init)
         self.opt_net.zero_grad(set_to_none=True)
         if loss.requires_grad:
             loss.backward()
