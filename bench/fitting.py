@@ -278,6 +278,25 @@ def run_streaming(body, n_seq: int, T: int, seed: int, iters: int):
         m = {k: np.mean([x[k] for x in ms]) * (1 if k == "ang" else 1000) for k in ms[0]}
         rows.append((f"motion, {noise} mm", "mocapd fit (2 passes)", m, np.percentile(tms, 50),
                      np.percentile(tms, 99)))  # fmt: skip
+    # steady state: the streaming fitter after its shape window (betas fixed), 120-frame
+    # motions, frames from SHAPE_FRAMES + 5 on
+    from mocapd.fitting.streaming import SHAPE_FRAMES
+
+    ms, tms = [], []
+    for th, be, tr in motions(body, n_seq, 120, rng):
+        f = StreamingFitter(body, FittingConfig(iters=iters, solver="lm"))
+        f.kama = kama
+        kp, conf = add_noise(body.keypoints(th.reshape(120, 72), be, tr), 20, 0.0, rng)
+        for i in range(120):
+            k3 = Keypoints3D(timestamp_ns=i, xyz_m=kp[i], conf=conf[i], frame="camera:c")
+            p, t = timed(f.fit, k3)
+            if i >= SHAPE_FRAMES + 5:
+                st = FitState(p.pose_aa, p.betas, p.scale, p.trans_m)
+                ms.append(metrics(body, (th[i], be[i], tr[i]), st, with_vertices=False))
+                tms.append(t)
+    m = {k: np.mean([x[k] for x in ms]) * (1 if k == "ang" else 1000) for k in ms[0]}
+    rows.append(("motion 120 fr, 20 mm", f"stream LM{iters}, shape fixed", m,
+                 np.percentile(tms, 50), np.percentile(tms, 99)))  # fmt: skip
     return rows
 
 
@@ -394,7 +413,9 @@ def report_targets(by: dict, iters: int, stream: bool) -> None:
               f"{_yes(gain >= 0.15)}")  # fmt: skip
     cand = [("cold " + n, by[("20 mm", n)], base) for n in ("KAMA", "KAMA+LM1", lm)]
     if stream:
-        cand.append(("streaming", by[("motion, 20 mm", f"stream LM{iters}")], base))
+        cand.append(("streaming (shape window)", by[("motion, 20 mm", f"stream LM{iters}")], base))
+        cand.append(("streaming (shape fixed)",
+                     by[("motion 120 fr, 20 mm", f"stream LM{iters}, shape fixed")], base))  # fmt: skip
     for label, r, b in cand:
         ratio = b[3] / r[3]
         ok_err = r[2]["mpjpe"] <= b[2]["mpjpe"]

@@ -192,9 +192,20 @@ def _frame(ti, tf, fx, fv):
 @njit
 def _rest(b, o_base, o_lin, q_base, q_lin):
     """Bone offsets o (24, 3) and pair offsets q (N, 3) for betas b."""
-    o = (o_base + o_lin @ b).reshape(24, 3)
-    q = (q_base + q_lin @ b).reshape(-1, 3)
-    return o, q
+    nb = b.shape[0]
+    o = o_base.copy()
+    for i in range(o.shape[0]):  # plain loops: numba's matrix @ vector is a BLAS call (~1 us)
+        v = 0.0
+        for k in range(nb):
+            v += o_lin[i, k] * b[k]
+        o[i] += v
+    q = q_base.copy()
+    for i in range(q.shape[0]):
+        v = 0.0
+        for k in range(nb):
+            v += q_lin[i, k] * b[k]
+        q[i] += v
+    return o.reshape(24, 3), q.reshape(-1, 3)
 
 
 @njit
@@ -321,7 +332,10 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
         cost += w_pose * pc
     if fit_shape:  # shape prior (beta - mu)^T prec (beta - mu)
         db = b - mu
-        pdb = prec @ db
+        pdb = np.zeros(nb)
+        for i in range(nb):
+            for j in range(nb):
+                pdb[i] += prec[i, j] * db[j]
         for i in range(nb):
             cost += db[i] * pdb[i]
     if temporal:
@@ -636,37 +650,61 @@ def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol):
     tabs = a[0]
     free = tabs[25]
     w_pose = a[11]
-    cost, active = _evaluate(x, 2 if iters > 0 else 0, a, H, g, kp, gj)
-    active = active.copy()
-    c0 = cost
+    # one _evaluate call site (LLVM inlines every call site of the large evaluation: three
+    # would triple this kernel's compile time): phase 0 = the start, 1 = a candidate step
+    # (cost only), 2 = the normal equations at an accepted point when another step follows
+    xe = x
+    mode = 2 if iters > 0 else 0
+    phase = 0
+    it = 0
+    cost = 0.0
+    c0 = 0.0
     acc = 0
-    for it in range(iters):
-        step, ok = _lm_step(H, g, lam, max_step, free, n)
-        if not ok:
-            lam *= 10.0
-            continue
-        if tol > 0 and -_quad(H, g, step) < tol * cost:
-            break
-        if w_pose > 0:
-            step = _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose)
-        xn = x + step
-        xn[i_s] = max(xn[i_s], 1e-3)
-        cn, act_n = _evaluate(xn, 0, a, H, g, kp_n, gj_n)
-        if cn < cost:
-            done = cost - cn < tol * cost
-            x = xn
-            cost = cn
+    active = np.zeros(23, dtype=np.bool_)
+    while True:
+        ce, act_e = _evaluate(xe, mode, a, H, g, kp_n, gj_n)
+        if phase == 0:
+            cost = ce
+            c0 = ce
+            active = act_e.copy()
             kp[:] = kp_n
             gj[:] = gj_n
-            active = act_n.copy()
-            lam = max(lam / 3.0, 1e-7)
-            acc += 1
-            if done:
-                break
-            if it + 1 < iters:  # H, g at the new point only when another step follows
-                _evaluate(x, 2, a, H, g, kp_n, gj_n)
-        else:
+        elif phase == 1:
+            it += 1
+            if ce < cost:
+                done = cost - ce < tol * cost
+                x = xe
+                cost = ce
+                kp[:] = kp_n
+                gj[:] = gj_n
+                active = act_e.copy()
+                lam = max(lam / 3.0, 1e-7)
+                acc += 1
+                if done or it >= iters:
+                    break
+                mode = 2  # H, g at the new point only when another step follows
+                phase = 2
+                continue
             lam = min(lam * 8.0, 1e8)
+        found = False
+        while it < iters:
+            step, ok = _lm_step(H, g, lam, max_step, free, n)
+            if not ok:
+                lam *= 10.0
+                it += 1
+                continue
+            if tol > 0 and -_quad(H, g, step) < tol * cost:
+                break  # converged: the model predicts less than tol
+            if w_pose > 0:
+                step = _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose)
+            xe = x + step
+            xe[i_s] = max(xe[i_s], 1e-3)
+            found = True
+            break
+        if not found:
+            break
+        mode = 0
+        phase = 1
     return x, c0, cost, acc, kp, gj
 
 
@@ -684,13 +722,16 @@ def adam_solve(x0, ti, tf, fx, fv, iters, lrv, beta1, beta2, free_mask):
     m = np.zeros(n)
     v = np.zeros(n)
     a = _frame(ti, tf, fx, fv)
-    c0 = -1.0
+    c0 = 0.0
+    cost = 0.0
     b1p = 1.0
     b2p = 1.0
-    for i in range(iters):
-        cost, _act = _evaluate(x, 1, a, H, g, kp, gj)
+    for i in range(iters + 1):  # the last pass: the final cost (one _evaluate call site)
+        cost, _act = _evaluate(x, 1 if i < iters else 0, a, H, g, kp, gj)
         if i == 0:
             c0 = cost
+        if i == iters:
+            break
         b1p *= beta1
         b2p *= beta2
         for j in range(n):
@@ -701,9 +742,6 @@ def adam_solve(x0, ti, tf, fx, fv, iters, lrv, beta1, beta2, free_mask):
             vh = v[j] / (1 - b2p)
             x[j] = x[j] - free_mask[j] * lrv[j] * mh / (np.sqrt(vh) + 1e-8)
         x[i_s] = max(x[i_s], 1e-3)
-    cost, _act = _evaluate(x, 0, a, H, g, kp, gj)
-    if c0 < 0:
-        c0 = cost
     return x, c0, cost, kp, gj
 
 
