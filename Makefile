@@ -16,6 +16,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(TORCH)
 	$(BIN)/python -m pip install -q -e '.[dev,refine,ray]'
+	# compile the fitting kernels into numba's cache once, here (tens of seconds)
+	$(BIN)/mocapd warm --all
 	touch $(STAMP)
 
 test: $(STAMP)

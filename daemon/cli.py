@@ -34,6 +34,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "bench": ("mocapd.daemon.cli_bench", "run the benchmarks in bench/ and print their tables"),
     "status": ("mocapd.daemon.cli_status", "print a running daemon's metrics as a table"),
     "check-config": ("mocapd.daemon.cli_check_config", "validate a config file"),
+    "warm": ("mocapd.daemon.cli_warm", "compile the fitting kernels into numba's disk cache (once per install)"),
     "estop": ("mocapd.daemon.cli_estop", "latch (or clear) the emergency stop of a running daemon"),
 }
 

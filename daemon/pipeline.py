@@ -105,7 +105,7 @@ def default_components() -> Components:
     load_calib = imp("mocapd.calibration.formats", "load_calibration", "calibration files")
 
     def make_fitter(fcfg):
-        return fitter_cls(load_body(fcfg.body), fcfg)
+        return fitter_cls(load_body(fcfg.body), fcfg, compile=getattr(fcfg, "compile", "wait"))
 
     def make_detector(mcfg, with_mask: bool = False):
         # the full-image person mask costs 3-12 ms a frame and only a recording for the
@@ -690,7 +690,9 @@ class Pipeline:
 
     def _start(self) -> Pipeline:
         c = self.cfg
-        self.fitter = self.comp.make_fitter(c.fitting)
+        # replay (data time) must be deterministic: its fitter compiles before the first frame
+        fcfg = c.fitting.model_copy(update={"compile": "wait"}) if self.data_time else c.fitting
+        self.fitter = self.comp.make_fitter(fcfg)
         self._body = getattr(self.fitter, "body", None)
         self._grouper = None
         if len(self.workers) > 1 and self.comp.make_grouper is not None:
@@ -1231,6 +1233,8 @@ class Pipeline:
             "sinks": sinks,
             "estop": self.estopped,
             "multiview": self.multiview,
+            # "compiled" | "numpy" (kernels still compiling in the background) | None
+            "fit_path": getattr(self.fitter, "path", None),
         }
 
     def fps(self, stage: str = "publish") -> float:
@@ -1240,8 +1244,11 @@ class Pipeline:
         """Short STATUS= text: fps and tracking state."""
         st = self.tracking.state or "no person"
         cams = sum(1 for w in self.workers.values() if w.up)
-        return (f"{self.fps('publish'):.1f} poses/s, {st}, {self.tracking.ratio * 100:.0f}% tracked, "
+        line = (f"{self.fps('publish'):.1f} poses/s, {st}, {self.tracking.ratio * 100:.0f}% tracked, "
                 f"{cams}/{len(self.workers)} cameras up")
+        if getattr(self.fitter, "path", None) == "numpy":
+            line += ", fitting kernels compiling (numpy path)"
+        return line
 
 
 __all__ = ["Pipeline", "Components", "default_components", "FrameResult", "Trace", "sanitize_keypoints", "N_KP"]

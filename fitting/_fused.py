@@ -603,7 +603,8 @@ def _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose):
     perm, lo_t, hi_t, Ap, An, w_limit, w_rest, free = (tabs[17], tabs[18], tabs[19], tabs[20],
                                                          tabs[21], tabs[22], tabs[23], tabs[25])  # fmt: skip
     th_n = (x[:_NT] + step[:_NT]).reshape(24, 3)
-    _c, gl, Hl, act_n, r2 = _limit_kernel(th_n, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, True)
+    jac = x.shape[0] > 0  # True, typed bool: a literal True would compile _limit_kernel again
+    _c, gl, Hl, act_n, r2 = _limit_kernel(th_n, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, jac)
     any_new = False
     pen = 0.0
     for i in range(act_n.shape[0]):
@@ -771,7 +772,8 @@ def shape_info(x, ti, tf, fx, fv):
     g = np.zeros(n)
     kp = np.empty((26, 3))
     gj = np.empty((24, 3))
-    _evaluate(x, 2, fr, H, g, kp, gj)
+    # mode 2 typed int64 (as lm_solve's): a literal 2 would compile _evaluate a second time
+    _evaluate(x, n - n + 2, fr, H, g, kp, gj)
     oth = np.empty(free.shape[0], dtype=np.int64)
     m = 0
     for i in range(free.shape[0]):

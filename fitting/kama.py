@@ -41,12 +41,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mocapd.fitting._jit import carray, njit
+from mocapd.fitting._jit import carray, njit, python_twin
 from mocapd.fitting.kinematics import (
     Kinematics,
     ShapeState,
     _exp_jr_kernel,
-    _fk_kernel,
+    _fk_pos,
     exp_and_right_jacobian,
 )
 from mocapd.fitting.rotations import rotmat_between, rotmat_to_rotvec
@@ -195,6 +195,21 @@ def _det3(A):
 
 
 @njit
+def _order3_desc(S):
+    """np.argsort(-S) of three values (stable), without numba's quicksort (seconds of compile)."""
+    o = np.empty(3, dtype=np.int64)
+    i0, i1, i2 = 0, 1, 2
+    if S[i1] > S[i0]:
+        i0, i1 = i1, i0
+    if S[i2] > S[i1]:
+        i1, i2 = i2, i1
+        if S[i1] > S[i0]:
+            i0, i1 = i1, i0
+    o[0], o[1], o[2] = i0, i1, i2
+    return o
+
+
+@njit
 def _kabsch3(a, b, w):
     """Weighted Kabsch of one point set (N, 3), (N, 3), (N,) for the fused KAMA:
     -> (R, rank). The 3x3 cross-covariance's SVD by one-sided (Hestenes) Jacobi in plain
@@ -251,12 +266,12 @@ def _kabsch3(a, b, w):
     S = np.empty(3)
     for c in range(3):
         S[c] = np.sqrt(A[0, c] ** 2 + A[1, c] ** 2 + A[2, c] ** 2)
-    o = np.argsort(-S)
+    o = _order3_desc(S)
     s0 = S[o[0]]
     rank = 0
     if s0 > 1e-18:
         thr = 1e-9 * s0
-        rank = (S[0] > thr) + (S[1] > thr) + (S[2] > thr)
+        rank = int(S[0] > thr) + int(S[1] > thr) + int(S[2] > thr)
     if rank < 2:
         return np.eye(3), rank
     # H V = A (orthogonal columns): H = U S V^T with U = A's columns normalised (the third
@@ -459,7 +474,8 @@ class KamaResult:
 class Kama:
     """KAMA for one body model (precomputes the rest keypoints and index tables)."""
 
-    def __init__(self, body, kin: Kinematics | None = None, hinge_twist: bool = True) -> None:
+    def __init__(self, body, kin: Kinematics | None = None, hinge_twist: bool = True,
+                 warm: bool = True) -> None:  # fmt: skip
         self.body = body
         self.hinge_twist = bool(hinge_twist)
         self.kin = kin or Kinematics(body)
@@ -492,12 +508,23 @@ class Kama:
         self._alt_diff = self._alt_to - self._alt_from
         self._stages = [(st, np.array(st), self.parents[list(st)]) for st in _STAGES]
         self._fused_tables()
-        # compile (or load from numba's disk cache) every kernel now, not on a live frame:
-        # the rest keypoints with bent elbows/knees pass through all of them
+        self._numpy = False  # set_numpy: the fused kernel's plain-Python twin (no compile)
+        if warm:
+            self.warm_up()
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's disk cache) the fused KAMA kernel and the jac-free
+        kinematics now, not on a live frame: the rest keypoints with bent elbows/knees pass
+        through all of their branches."""
         th = np.zeros((N_JOINTS, 3))
         for name in ("l_knee", "r_knee", "l_elbow", "r_elbow"):
             th[_J[name]] = (0.5, 0.0, 0.0) if "knee" in name else (0.0, 0.5, 0.0)
         self(self.kin.forward(th).kp, np.ones(N_KP))
+
+    def set_numpy(self, on: bool) -> None:
+        """Numpy mode on / off: :meth:`__call__` runs the fused kernel's plain-Python twin
+        (:func:`mocapd.fitting._jit.python_twin`: the same code, nothing compiled, ~5 ms)."""
+        self._numpy = bool(on)
 
     def _shape(self, betas) -> tuple[ShapeState, np.ndarray]:
         key = b"" if betas is None else np.asarray(betas, np.float64).tobytes()
@@ -602,11 +629,14 @@ class Kama:
     def __call__(self, kp3d, conf, betas=None, min_conf: float = 0.0) -> KamaResult:
         """KAMA on keypoints (26, 3) with confidences (26,): one compiled call
         (:func:`_kama_kernel`, the same rules as :meth:`call_reference`)."""
-        X, c = _sanitize_kernel(carray(np.reshape(kp3d, (N_KP, 3))),
-                                carray(np.reshape(conf, (N_KP,))), float(min_conf))  # fmt: skip
+        san, kern = _sanitize_kernel, _kama_kernel
+        if self._numpy:
+            san, kern = python_twin(san), python_twin(kern)
+        X, c = san(carray(np.reshape(kp3d, (N_KP, 3))), carray(np.reshape(conf, (N_KP,))),
+                   float(min_conf))  # fmt: skip
         sh, Xbar = self._shape(betas)
-        aa, s, t, kp, det = _kama_kernel(X, c, Xbar, sh.o, sh.q, self._fk_tabs, *self._ktabs,
-                                         self.hinge_twist)  # fmt: skip
+        aa, s, t, kp, det = kern(X, c, Xbar, sh.o, sh.q, self._fk_tabs, *self._ktabs,
+                                 self.hinge_twist)  # fmt: skip
         return KamaResult(aa, float(s), t, kp, det)
 
     def call_reference(self, kp3d, conf, betas=None, min_conf: float = 0.0) -> KamaResult:
@@ -1030,8 +1060,8 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
         if kab_local[j]:
             aa[j] = _log_one(_mtm3(G[parents[j]], G[j]))
     # Procrustes scale and translation on the articulated model's keypoints
-    kp = _fk_kernel(aa, o, q, parents, order, j_idx, kp_idx, cpair, p_pose, dO, dq, 26, False,
-                    False)[3]  # fmt: skip
+    # (the jac-free kinematics kernel, the signature Kinematics.forward warms: one compile)
+    kp = _fk_pos(aa, o, q, parents, order, j_idx, kp_idx, cpair, p_pose, dO, dq, X.shape[0])[3]
     ws = c.sum()
     s = 1.0
     t = np.zeros(3)

@@ -238,6 +238,15 @@ def _fk_kernel(theta, o, q, parents, order, j_idx, kp_idx, c, p_pose, dO, dq, n_
     return R, G, g, kp, Jt, Jb
 
 
+@njit
+def _fk_pos(theta, o, q, parents, order, j_idx, kp_idx, c, p_pose, dO, dq, n_kp):
+    """:func:`_fk_kernel` without Jacobians (constant ``jac``: their code is left out of the
+    compiled kernel, a third of its compile time). -> R, G, g, kp."""
+    R, G, g, kp, _Jt, _Jb = _fk_kernel(theta, o, q, parents, order, j_idx, kp_idx, c, p_pose,
+                                       dO, dq, n_kp, False, False)  # fmt: skip
+    return R, G, g, kp
+
+
 @dataclass
 class ShapeState:
     """Rest quantities for one ``betas``: J (24, 3) rest joints, o (24, 3) bone
@@ -391,6 +400,10 @@ class Kinematics:
         kernel, :func:`_fk_kernel`)."""
         s = shape or self._rest_shape
         theta = carray(theta).reshape(N_JOINTS, 3)
+        if not (jac or jac_beta):
+            return FKState(*_fk_pos(theta, carray(s.o), carray(s.q), self.parents, self._perm,
+                                    self.j_idx, self.kp_idx, self.c, self._p_pose2, self.dO,
+                                    self.dq, N_KP))  # fmt: skip
         R, G, g, kp, Jt, Jb = _fk_kernel(
             theta, carray(s.o), carray(s.q), self.parents, self._perm, self.j_idx,
             self.kp_idx, self.c, self._p_pose2, self.dO, self.dq, N_KP, bool(jac),
@@ -409,7 +422,7 @@ class Kinematics:
         the compiled kernel with)."""
         s = shape or self._rest_shape
         theta = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
-        R, Jr = exp_and_right_jacobian(theta, jac)
+        R, Jr = exp_and_right_jacobian_numpy(theta, jac)  # no compiled kernel on this path
         G = self.chain(R)
         Gpar = G[self.par_or_root]
         Gpar[0] = _EYE3

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocapd.fitting import _fused
-from mocapd.fitting._jit import carray, njit
+from mocapd.fitting._jit import carray, njit, python_twin
 from mocapd.fitting.kinematics import FKState, Kinematics
 from mocapd.fitting.prior import PosePrior
 from mocapd.fitting.types import N_JOINTS, N_KP
@@ -201,7 +201,7 @@ class Refiner:
     def __init__(self, body, kin: Kinematics | None = None, prior: PosePrior | None = None,
                  w_2d: float = 1.0, w_3d: float = 500.0, w_pose: float = 5.0,
                  w_shape: float = 4.78, w_temporal: float = 0.0, fit_shape: bool = True,
-                 frozen_joints=None) -> None:  # fmt: skip
+                 frozen_joints=None, warm: str | None = "all") -> None:  # fmt: skip
         self.kin = kin or Kinematics(body)
         self.prior = prior or PosePrior()
         self.w_2d, self.w_3d, self.w_pose = float(w_2d), float(w_3d), float(w_pose)
@@ -236,10 +236,13 @@ class Refiner:
         self._prior_pt = None  # (theta bytes, limit_terms result, active, r2): last step end
         self._fk_cache = None  # (key, FKState, prior terms, ...) of the last accepted LM state
         self.last_fk = None  # FKState of the state the last solve returned
+        # numpy mode (set_numpy): the reference path with no compiled kernel at all
+        self._numpy = False
         # joints no keypoint moves (their Jacobian columns are zero): kept where they start,
         # and left out of the normal equations (smaller solve)
         if frozen_joints is None:
-            J = self.kin.forward(np.full((N_JOINTS, 3), 0.1), jac=True).J_theta
+            # (numpy: the compiled Jacobian kernel is not needed by the fused solvers)
+            J = self.kin.forward_numpy(np.full((N_JOINTS, 3), 0.1), jac=True).J_theta
             colmax = np.abs(J).reshape(-1, N_JOINTS, 3).max(axis=(0, 2))
             frozen_joints = np.nonzero(colmax < 1e-12)[0]
         self.frozen_joints = np.asarray(frozen_joints, dtype=np.int64)
@@ -254,24 +257,39 @@ class Refiner:
         self._no_views = (np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3)),
                           np.zeros((0, N_KP, 2)), np.zeros((0, N_KP)))  # fmt: skip
         _dposv(np.eye(2), np.ones(2))  # LAPACK's first call initialises it (~0.1 s): not on a frame
-        self._warm_up()
+        if warm:
+            self.warm_up(warm)
 
-    def _warm_up(self) -> None:
-        """Run every compiled kernel once (numba compiles, or loads from its disk cache,
-        on a first call: not on a live frame); leaves no state behind."""
+    def warm_up(self, solver: str = "all") -> None:
+        """Run the fused kernels a solver uses once (numba compiles them, or loads them from
+        its disk cache, on a first call: not on a live frame); leaves no state behind.
+
+        ``solver``: "lm" (:func:`_fused.lm_solve`), "adam" (:func:`_fused.adam_solve`) or
+        "all" (both); the shape information kernel too when the shape is fitted. The
+        reference paths (``*_reference``, :meth:`evaluate`) are never warmed: they compile
+        on their first call (tests, tools)."""
+        if solver not in ("lm", "adam", "all"):
+            raise ValueError(f"solver must be 'lm', 'adam' or 'all', not {solver!r}")
         fd = FrameData(np.zeros((N_KP, 3)), np.ones(N_KP))
         x = self.pack(FitState(np.full((N_JOINTS, 3), 0.1), np.zeros(self.nb), 1.0, np.zeros(3)))
-        for kw in ({}, {"hess": False}, {"jac": False}):
-            self.evaluate(x, fd, **kw)
-        self.prior.limit_terms(np.full((N_JOINTS, 3), 0.1), jac=False)
         st = self.unpack(x)
-        self.solve_lm(st, fd, iters=1)
-        self.solve_adam(st, fd, iters=1)
+        if solver in ("lm", "all"):
+            self.solve_lm(st, fd, iters=1)
+        if solver in ("adam", "all"):
+            self.solve_adam(st, fd, iters=1)
         self.shape_information(st, fd)
-        fd.theta_prev = st.theta
-        self.solve_lm(st, fd, iters=1)
         self._last_fk = self._last_eval = None
         self.last_fk = None
+
+    def set_numpy(self, on: bool) -> None:
+        """Numpy mode on / off: :meth:`evaluate` (and so the ``*_reference`` solvers and
+        :meth:`shape_information_reference`) then run on numpy and plain-Python twins of the
+        kernels (:func:`mocapd.fitting._jit.python_twin`) only, never compiling: the live
+        fitter's path while the kernels compile in the background (a few ms a frame)."""
+        self._numpy = bool(on)
+        self._fk_cache = None
+        self._shape_cache = None
+        self._prior_pt = None
 
     # ------------------------------------------------------------- packing
     def pack(self, s: FitState) -> np.ndarray:
@@ -322,8 +340,8 @@ class Refiner:
         if cached is not None:
             st = cached[1]
         else:
-            st = self.kin.forward(th, self._shape(betas), jac=jac,
-                                  jac_beta=jac and self.fit_shape)  # fmt: skip
+            fwd = self.kin.forward_numpy if self._numpy else self.kin.forward
+            st = fwd(th, self._shape(betas), jac=jac, jac_beta=jac and self.fit_shape)
         self._last_fk = st
         P = s * st.kp + t  # (26, 3) posed keypoints
         sel, wq3, allk = self._prep(fd)
@@ -331,7 +349,7 @@ class Refiner:
         has3 = self.w_3d > 0 and sel.size > 0
         if jac:  # data terms and their normal equations: one compiled kernel
             xc, vk = self._views(fd, views)
-            cost, H, g = _normal_eq(
+            cost, H, g = (python_twin(_normal_eq) if self._numpy else _normal_eq)(
                 st.J_theta, st.J_beta if self.fit_shape else self._no_beta, st.kp, xc, sel,
                 wq3, float(s), t, self.n_params, self._i_s, has3, *vk, self.w_2d, hess,
             )  # fmt: skip
@@ -365,7 +383,7 @@ class Refiner:
                     pc, pg, pHl = pk[1]
                     self.prior.last_active, self.prior.last_r2 = pk[2], pk[3]
                 else:
-                    pc, pg, pHl = self.prior.limit_terms(th, jac=jac)
+                    pc, pg, pHl = self._limit_terms(th, jac)
             cost += self.w_pose * pc
         if jac:
             pr = self.prior
@@ -401,6 +419,10 @@ class Refiner:
         if self.w_pose > 0 and pHl is not None:
             H.flat[self._prior_flat] += (self.w_pose * pHl).ravel()
         return cost, H, g
+
+    def _limit_terms(self, th, jac: bool):
+        pr = self.prior
+        return pr.limit_terms_numpy(th, jac=jac) if self._numpy else pr.limit_terms(th, jac=jac)
 
     def _prep(self, fd: FrameData):
         """Per-frame constants (cached on the FrameData): selected keypoints, their L3D
@@ -594,7 +616,7 @@ class Refiner:
         residuals at the step's end and solve once more (instead of a rejected step)."""
         th_n = (x[:_NT] + step[:_NT]).reshape(N_JOINTS, 3)
         pr = self.prior
-        res = pr.limit_terms(th_n)
+        res = self._limit_terms(th_n, True)
         self._prior_pt = (th_n.tobytes(), res, pr.last_active, pr.last_r2)
         new = pr.last_active & ~active
         if not new.any():

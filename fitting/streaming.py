@@ -28,6 +28,7 @@ static parameter); then ``mu`` is kept fixed.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 
 import numpy as np
@@ -99,16 +100,19 @@ class StreamingFitter:
     else the starting estimate (the shape then follows the refinement); ``shape_frames``:
     the shape window in tracked frames (default :data:`SHAPE_FRAMES`)."""
 
-    def __init__(self, body, cfg=None, betas=None, shape_frames: int | None = None) -> None:
+    def __init__(self, body, cfg=None, betas=None, shape_frames: int | None = None,
+                 compile: str = "wait") -> None:  # fmt: skip
         from mocapd.daemon.config import FittingConfig
         from mocapd.fitting import load_body_model
 
+        if compile not in ("wait", "background"):
+            raise ValueError(f"compile must be 'wait' or 'background', not {compile!r}")
         self.cfg = cfg if cfg is not None else FittingConfig()
         self.body = load_body_model(body) if isinstance(body, str) else body
-        self.kama = Kama(self.body)
         c = self.cfg
+        self.kama = Kama(self.body, warm=False)
         kw = dict(kin=self.kama.kin, w_2d=c.w_2d, w_3d=c.w_3d, w_pose=c.w_pose,
-                  w_shape=c.w_shape, w_temporal=c.w_temporal)  # fmt: skip
+                  w_shape=c.w_shape, w_temporal=c.w_temporal, warm=None)  # fmt: skip
         self.refiner = Refiner(self.body, fit_shape=c.fit_shape, **kw)
         self._refiner_fixed = Refiner(self.body, fit_shape=False, **kw) if c.fit_shape else None
         self.shape_frames = int(SHAPE_FRAMES if shape_frames is None else shape_frames)
@@ -116,7 +120,75 @@ class StreamingFitter:
         if betas is not None:  # a known shape: the start (fit_shape) or fixed (not fit_shape)
             b = np.asarray(betas, dtype=np.float64).ravel()[: self.refiner.nb]
             self._betas0[: b.size] = b
+        self.compile_s: float | None = None  # how long the warm-up took (None: not done)
+        self.compile_error: BaseException | None = None
+        self._ready = threading.Event()
+        self._numpy = False
+        self._thread = None
+        if compile == "wait":
+            self._warm()
+        else:
+            self._set_numpy(True)
+            self._thread = threading.Thread(target=self._warm_bg, name="fit-compile", daemon=True)
+            self._thread.start()
         self.reset()
+
+    # ------------------------------------------------------- compiled kernels
+    def _warm(self) -> None:
+        """Compile (or load from numba's cache) the kernels this fitter's configuration uses:
+        the fused KAMA, the fused solver of ``cfg.solver`` and the shape information (when
+        the shape is fitted); the Adam kernel only for ``solver = "adam"``, references never."""
+        t = time.perf_counter()
+        self._warm_up_kernels()
+        self.compile_s = time.perf_counter() - t
+        self._ready.set()
+
+    def _warm_up_kernels(self) -> None:
+        # private instances on the same tables: the live fitter's objects (and their caches)
+        # stay untouched while this runs in the background; the compiled code is shared
+        kin = self.kama.kin
+        Kama(self.body, kin=kin, warm=True)
+        c = self.cfg
+        if c.iters > 0:
+            kw = dict(kin=kin, w_2d=c.w_2d, w_3d=c.w_3d, w_pose=c.w_pose, w_shape=c.w_shape,
+                      w_temporal=c.w_temporal, warm=c.solver)  # fmt: skip
+            Refiner(self.body, fit_shape=c.fit_shape, **kw)
+        kin.forward(np.zeros((N_JOINTS, 3)))
+
+    def _warm_bg(self) -> None:
+        try:
+            self._warm()
+        except BaseException as e:  # stay on the numpy path: slower, still correct
+            self.compile_error = e
+            log.exception("compiling the fitting kernels failed; fitting stays on the numpy path")
+
+    def wait_compiled(self, timeout: float | None = None) -> bool:
+        """Block until the compiled kernels are ready (True) or ``timeout`` passes (False)."""
+        return self._ready.wait(timeout)
+
+    @property
+    def path(self) -> str:
+        """Which path fits the frames: "compiled" (the fused kernels) or "numpy" (their
+        plain-Python / numpy references, while the kernels compile in the background)."""
+        return "numpy" if self._numpy else "compiled"
+
+    def _set_numpy(self, on: bool) -> None:
+        self._numpy = on
+        for o in (self.kama, self.refiner, self._refiner_fixed):
+            if o is not None:
+                o.set_numpy(on)
+
+    def _switch_if_ready(self) -> None:
+        """Between frames only: the whole frame runs on one path."""
+        if self._numpy and self._ready.is_set():
+            self._set_numpy(False)
+            log.info("fitting kernels compiled in %.1f s: switched from the numpy path to the "
+                     "compiled one", self.compile_s)
+
+    def _forward(self, theta, betas):
+        kin = self.kama.kin
+        fwd = kin.forward_numpy if self._numpy else kin.forward
+        return fwd(theta, kin.shape(betas))
 
     def reset(self) -> None:
         """Forget the previous solution and the shape estimate (the next frame starts from KAMA)."""
@@ -144,16 +216,18 @@ class StreamingFitter:
             return init, None
         ref = self._refiner_fixed if (self._shape_fixed and self._refiner_fixed) else self.refiner
         if c.solver == "lm":
-            st = ref.solve_lm(init, fd, iters=c.iters, tol=LM_TOL)[0]
+            solve = ref.solve_lm_reference if self._numpy else ref.solve_lm
+            st = solve(init, fd, iters=c.iters, tol=LM_TOL)[0]
         else:
-            st = ref.solve_adam(init, fd, iters=c.iters, lr=c.lr)[0]
+            solve = ref.solve_adam_reference if self._numpy else ref.solve_adam
+            st = solve(init, fd, iters=c.iters, lr=c.lr)[0]
         return st, ref.last_fk
 
     def _pose(
         self, kp: Keypoints3D, st: FitState, tracking: str, timings: dict, fk=None
     ) -> BodyPose:
         if fk is None:
-            fk = self.kama.kin.forward(st.theta, self.kama.kin.shape(st.betas))
+            fk = self._forward(st.theta, st.betas)
         betas = np.zeros(N_BETAS)
         nb = min(N_BETAS, st.betas.size)
         betas[:nb] = st.betas[:nb]
@@ -173,6 +247,7 @@ class StreamingFitter:
 
     def fit(self, kp: Keypoints3D, cameras: dict | None = None) -> BodyPose:
         """Fit one frame of keypoints; returns the frame's BodyPose (always finite)."""
+        self._switch_if_ready()
         t0 = time.perf_counter()
         X, conf = sanitize(kp.xyz_m, kp.conf, self.cfg.min_conf)
         if np.count_nonzero(conf) < MIN_KEYPOINTS:
@@ -215,7 +290,8 @@ class StreamingFitter:
         posterior so far as prior), precision += the frame's shape information."""
         if self._shape_fixed or self.cfg.iters <= 0:
             return
-        self._shape_prec = self._shape_prec + self.refiner.shape_information(st, fd)
+        info = self.refiner.shape_information_reference if self._numpy else self.refiner.shape_information
+        self._shape_prec = self._shape_prec + info(st, fd)
         self._betas = st.betas.copy()
         self._n_shape += 1
         if self._n_shape >= self.shape_frames:
@@ -229,7 +305,7 @@ class StreamingFitter:
 
     def _rms(self, st: FitState, fk, X, conf) -> float:
         if fk is None:
-            fk = self.kama.kin.forward(st.theta, self.kama.kin.shape(st.betas))
+            fk = self._forward(st.theta, st.betas)
         kp = fk.kp * st.scale + st.trans
         w = conf / conf.sum()
         return float(np.sqrt(w @ ((kp - X) ** 2).sum(-1)))

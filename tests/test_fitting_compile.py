@@ -1,0 +1,179 @@
+"""StreamingFitter's compile modes: "background" fits on the numpy path (nothing compiled)
+until the kernels are ready, then switches; "wait" compiles first. Python twins of kernels."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+import threading
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.config import FittingConfig
+from mocapd.fitting import _fused
+from mocapd.fitting._jit import python_twin
+from mocapd.fitting.prior import sample_limited_poses
+from mocapd.fitting.streaming import StreamingFitter
+from mocapd.fitting.toy_body import make_toy_body
+from mocapd.fitting.types import Keypoints3D
+
+
+@pytest.fixture(scope="module")
+def toy():
+    return make_toy_body()
+
+
+def _frames(toy, T, seed=0):
+    rng = np.random.default_rng(seed)
+    a, b = sample_limited_poses(2, rng, frac=0.5, twist=False)
+    w = 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, T))
+    th = a[None] * (1 - w[:, None, None]) + b[None] * w[:, None, None]
+    th[:, 0] = np.stack([np.full(T, np.pi), np.linspace(0, 0.6, T), np.zeros(T)], -1)
+    trans = np.stack([np.linspace(-0.2, 0.2, T), np.full(T, 0.9), np.full(T, 3.5)], -1)
+    out = []
+    for t in range(T):
+        xyz = toy.keypoints(th[t], None, trans[t], 1.0)[0] + rng.normal(0, 0.01, (26, 3))
+        conf = np.ones(26)
+        conf[rng.choice(26, 3, replace=False)] = 0.0  # some missing keypoints
+        out.append(Keypoints3D(timestamp_ns=t, xyz_m=xyz, conf=conf, frame="camera:c", seq=t))
+    return out
+
+
+def _held(monkeypatch):
+    """Hold the background warm-up until the returned event is set."""
+    gate = threading.Event()
+    orig = StreamingFitter._warm_up_kernels
+
+    def held(self):
+        assert gate.wait(60)
+        orig(self)
+
+    monkeypatch.setattr(StreamingFitter, "_warm_up_kernels", held)
+    return gate
+
+
+@pytest.mark.parametrize("solver", ["lm", "adam"])
+def test_background_fits_on_numpy_path_then_switches(toy, monkeypatch, solver):
+    cfg = FittingConfig(iters=5, solver=solver)
+    frames = _frames(toy, 10)
+    ref = StreamingFitter(toy, cfg)  # compile = "wait"
+    assert ref.path == "compiled" and ref.wait_compiled(0)
+    want = [ref.fit(k) for k in frames]
+    gate = _held(monkeypatch)
+    f = StreamingFitter(toy, cfg, compile="background")
+    assert f.path == "numpy" and not f.wait_compiled(0)
+    got = [f.fit(k) for k in frames[:6]]
+    assert f.path == "numpy"  # still held: every one of these frames ran on the numpy path
+    # the same algorithm on both paths: rounding-level differences (LM); Adam's normalised
+    # steps amplify them a little over a warm-started sequence
+    tol, ktol = (1e-7, 1e-8) if solver == "lm" else (2e-5, 2e-5)  # rad, m
+    for p, q in zip(got, want[:6], strict=True):
+        assert p.tracking == q.tracking
+        np.testing.assert_allclose(p.pose_aa, q.pose_aa, atol=tol)
+        np.testing.assert_allclose(p.betas, q.betas, atol=tol)
+        np.testing.assert_allclose(p.keypoints_m, q.keypoints_m, atol=ktol)
+        np.testing.assert_allclose(p.scale, q.scale, atol=ktol)
+    gate.set()
+    assert f.wait_compiled(60) and f.compile_error is None and f.compile_s > 0
+    assert f.path == "numpy"  # switches between frames, at the next fit
+    for k, q in zip(frames[6:], want[6:], strict=True):
+        p = f.fit(k)
+        assert f.path == "compiled"
+        np.testing.assert_allclose(p.pose_aa, q.pose_aa, atol=tol)
+        np.testing.assert_allclose(p.keypoints_m, q.keypoints_m, atol=ktol)
+
+
+def test_background_compile_failure_stays_on_numpy(toy, monkeypatch, caplog):
+    def boom(self):
+        raise RuntimeError("no compiler")
+
+    monkeypatch.setattr(StreamingFitter, "_warm_up_kernels", boom)
+    f = StreamingFitter(toy, FittingConfig(iters=3), compile="background")
+    f._thread.join(10)
+    assert isinstance(f.compile_error, RuntimeError) and not f.wait_compiled(0)
+    p = f.fit(_frames(toy, 1)[0])
+    assert f.path == "numpy" and p.is_finite() and p.tracking == "tracking"
+    assert "numpy path" in caplog.text
+
+
+def test_compile_mode_is_checked(toy):
+    with pytest.raises(ValueError, match="compile"):
+        StreamingFitter(toy, compile="later")
+
+
+def test_numpy_path_compiles_nothing(tmp_path):
+    """In a fresh process with an empty numba cache, a held background fitter fits frames
+    without a single numba compile (or cache load), in milliseconds."""
+    code = textwrap.dedent("""
+        import threading, time
+        import numpy as np
+        from numba.core import dispatcher
+        seen = []
+        orig = dispatcher.Dispatcher.compile
+        def rec(self, sig):
+            seen.append((threading.current_thread().name, self.py_func.__name__))
+            return orig(self, sig)
+        dispatcher.Dispatcher.compile = rec
+        from mocapd.daemon.config import FittingConfig
+        from mocapd.fitting.streaming import StreamingFitter
+        from mocapd.fitting.toy_body import make_toy_body
+        from mocapd.fitting.types import Keypoints3D
+        gate = threading.Event()
+        StreamingFitter._warm_up_kernels = lambda self: gate.wait()
+        toy = make_toy_body()
+        f = StreamingFitter(toy, FittingConfig(iters=5), compile="background")
+        th = np.zeros((24, 3)); th[18, 1] = 0.5
+        ms = []
+        for t in range(5):
+            xyz = toy.keypoints(th + 0.01 * t, None, np.array([0, 0.9, 3.5]), 1.0)[0]
+            t0 = time.perf_counter()
+            p = f.fit(Keypoints3D(timestamp_ns=t, xyz_m=xyz, conf=np.ones(26)))
+            ms.append((time.perf_counter() - t0) * 1e3)
+        assert p.tracking == "tracking" and f.path == "numpy", (p.tracking, f.path)
+        print("compiles", seen)
+        print("ms", max(ms[1:]))
+    """)
+    env = {"NUMBA_CACHE_DIR": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env=env)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "compiles []" in r.stdout, r.stdout
+    assert float(r.stdout.split("ms ")[1]) < 200  # a few ms; generous for a loaded machine
+
+
+def test_python_twin_matches_kernel():
+    """A twin runs the kernel's own code (callees twinned too) in plain Python."""
+    tw = python_twin(_fused._cholesky_solve)
+    assert tw is python_twin(_fused._cholesky_solve)  # memoised
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(6, 6))
+    A = A @ A.T + 6 * np.eye(6)
+    b = rng.normal(size=6)
+    x1, ok1 = _fused._cholesky_solve(A.copy(), b.copy())
+    x2, ok2 = tw(A.copy(), b.copy())
+    assert ok1 and ok2
+    np.testing.assert_allclose(x2, x1, rtol=1e-12)
+    np.testing.assert_allclose(A @ x2, b, atol=1e-10)
+    # callees are twins, not dispatchers
+    assert tw.__globals__ is not _fused._cholesky_solve.py_func.__globals__
+    sh = python_twin(_fused.shape_info)
+    assert not hasattr(sh.__globals__["_evaluate"], "overloads")
+
+
+def test_warm_verb_prints_cache_and_time(capsys):
+    import argparse
+
+    from mocapd.daemon import cli_warm
+    from mocapd.daemon.cli import VERBS
+    from mocapd.fitting._jit import cache_location
+
+    assert VERBS["warm"][0] == "mocapd.daemon.cli_warm"
+    p = argparse.ArgumentParser()
+    cli_warm.add_arguments(p)
+    assert cli_warm.main(p.parse_args([])) == 0
+    out = capsys.readouterr().out
+    assert f"numba cache: {cache_location()}" in out
+    assert "KAMA, lm, shape information" in out and " s " in out
+    assert cli_warm.main(p.parse_args(["--config", "/nonexistent.toml"])) == 2
