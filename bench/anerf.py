@@ -40,9 +40,9 @@ PRESETS = {
     "cpu": {
         "synthetic": {"frames": 6, "size": 64, "views": [1, 3], "iters": 500},
         # 100 frames of the demo at 60 fps, every 4th (25 poses, 15 fps apart)
-        "demo": {"frames": 25, "stride": 4, "max_side": 256, "iters": 1000,
-                 "train": {"pose_start": 500, "pose_lr": 4e-3, "pose_step_every": 20, "trans_lr": 5e-4,
-                           "w_anchor": 100.0, "render_every": 500}},
+        "demo": {"frames": 25, "stride": 4, "max_side": 256, "iters": 2000,
+                 "train": {"pose_start": 1000, "pose_lr": 4e-3, "pose_step_every": 20, "trans_lr": 5e-4,
+                           "w_anchor": 100.0, "render_every": 1000}},
         "train": {"n_rays": 256, "n_coarse": 24, "n_fine": 8, "pose_start": 250, "render_every": 250, "ckpt_every": 100},
     },
     "gpu": {
