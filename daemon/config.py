@@ -106,8 +106,9 @@ class FilterConfig(Section):
 
     enabled: bool = Field(True, description="apply the One Euro filter")
     target: Literal["pose", "keypoints"] = Field("keypoints", description="filter the keypoints before fitting, or the pose after")
-    min_cutoff_hz: float = Field(1.0, gt=0, description="One Euro minimum cutoff frequency")
-    beta: float = Field(0.05, ge=0, description="One Euro speed coefficient")
+    min_cutoff_hz: float = Field(1.7, gt=0, description="One Euro minimum cutoff frequency (Hz, at rest)")
+    beta: float = Field(20.0, ge=0, description="One Euro speed coefficient: cutoff rises by beta Hz per m/s "
+                        "(keypoints in metres; per rad/s with target = pose)")
     d_cutoff_hz: float = Field(1.0, gt=0, description="One Euro cutoff for the derivative")
     lost_after_s: float = Field(0.5, gt=0, description="no good pose for this long → tracking lost")
     min_tracked_keypoints: int = Field(8, ge=1, le=26, description="fewer confident keypoints counts as no pose")
