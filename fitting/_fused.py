@@ -33,7 +33,7 @@ import numba
 import numpy as np
 
 from mocapd.fitting._jit import njit
-from mocapd.fitting.kinematics import _exp_jr_kernel
+from mocapd.fitting.kinematics import _cp1, _cp2, _exp_jr_kernel
 from mocapd.fitting.prior import _limit_kernel
 
 __all__ = ["build_tables", "evaluate", "lm_solve", "adam_solve"]
@@ -240,7 +240,7 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
         j = order[jj]
         p = parents[j]
         if p < 0:
-            G[j] = R[j]
+            _cp2(G[j], R[j])
             for r in range(3):
                 gj[j, r] = o[j, r]
         else:
@@ -424,7 +424,7 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
                 j = order[jj]
                 p = parents[j]
                 if p < 0:
-                    dg[j] = dO[j]
+                    _cp2(dg[j], dO[j])
                 else:
                     for r in range(3):
                         for bb in range(nb):
@@ -635,9 +635,13 @@ def _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose):
 
 
 @njit
-def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol):
+def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol, info):
     """Levenberg-Marquardt from x0 (Refiner.solve_lm_reference's loop, fused).
-    -> (x, cost0, cost, accepted, kp (26, 3), joints (24, 3)) of the returned state."""
+    -> (x, cost0, cost, accepted, kp (26, 3), joints (24, 3), S (B, B)) of the returned state;
+    S = the shape information at it (:func:`shape_info`) when ``info`` and the shape is
+    fitted, else zeros. The shape information is computed here, through the one evaluation
+    call site, instead of in a kernel of its own: each kernel that calls the evaluation
+    inlines a copy of it (a separate kernel was 4 s more cold compile)."""
     n = x0.shape[0]
     H = np.empty((n, n))
     g = np.empty(n)
@@ -651,11 +655,13 @@ def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol):
     tabs = a[0]
     free = tabs[25]
     w_pose = a[11]
+    want = info and tabs[24]  # the shape information (only when the shape is fitted)
     # one _evaluate call site (LLVM inlines every call site of the large evaluation: three
     # would triple this kernel's compile time): phase 0 = the start, 1 = a candidate step
-    # (cost only), 2 = the normal equations at an accepted point when another step follows
+    # (cost only), 2 = the normal equations at an accepted point when another step follows,
+    # 3 = the normal equations at the returned point (shape information)
     xe = x
-    mode = 2 if iters > 0 else 0
+    mode = 2 if (iters > 0 or want) else 0
     phase = 0
     it = 0
     cost = 0.0
@@ -664,25 +670,31 @@ def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol):
     active = np.zeros(23, dtype=np.bool_)
     while True:
         ce, act_e = _evaluate(xe, mode, a, H, g, kp_n, gj_n)
+        if phase == 3:
+            break
         if phase == 0:
             cost = ce
             c0 = ce
             active = act_e.copy()
-            kp[:] = kp_n
-            gj[:] = gj_n
+            _cp2(kp, kp_n)
+            _cp2(gj, gj_n)
         elif phase == 1:
             it += 1
             if ce < cost:
                 done = cost - ce < tol * cost
                 x = xe
                 cost = ce
-                kp[:] = kp_n
-                gj[:] = gj_n
+                _cp2(kp, kp_n)
+                _cp2(gj, gj_n)
                 active = act_e.copy()
                 lam = max(lam / 3.0, 1e-7)
                 acc += 1
                 if done or it >= iters:
-                    break
+                    if not want:
+                        break
+                    phase = 3  # H at the returned point
+                    mode = 2
+                    continue
                 mode = 2  # H, g at the new point only when another step follows
                 phase = 2
                 continue
@@ -703,10 +715,12 @@ def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol):
             found = True
             break
         if not found:
-            break
+            break  # (H is the normal equations at x: evaluated with mode 2 there)
         mode = 0
         phase = 1
-    return x, c0, cost, acc, kp, gj
+    nb = ti[1]
+    S = _schur_info(H, free, nb, a[13]) if want else np.zeros((nb, nb))
+    return x, c0, cost, acc, kp, gj, S
 
 
 @njit
@@ -758,22 +772,17 @@ def evaluate(x, mode, ti, tf, fx, fv):
     return cost, H, g, kp, gj
 
 
-@njit
 def shape_info(x, ti, tf, fx, fv):
     """The shape information at x: the Schur complement of H = J^T J (all terms) on the
     betas, the other free parameters eliminated (Cholesky), minus the shape prior's
-    precision (Refiner.shape_information). -> (B, B)."""
-    n = x.shape[0]
-    fr = _frame(ti, tf, fx, fv)
-    tabs = fr[0]
-    free = tabs[25]
-    nb = ti[1]
-    H = np.zeros((n, n))
-    g = np.zeros(n)
-    kp = np.empty((26, 3))
-    gj = np.empty((24, 3))
-    # mode 2 typed int64 (as lm_solve's): a literal 2 would compile _evaluate a second time
-    _evaluate(x, n - n + 2, fr, H, g, kp, gj)
+    precision (Refiner.shape_information). -> (B, B). :func:`lm_solve` with no iteration
+    (its one evaluation call site: no kernel of its own to compile)."""
+    return lm_solve(x, ti, tf, fx, fv, 0, 0.0, 0.0, 0.0, True)[6]
+
+
+@njit
+def _schur_info(H, free, nb, prec):
+    """:func:`shape_info`'s Schur complement from the normal equations H at the point."""
     oth = np.empty(free.shape[0], dtype=np.int64)
     m = 0
     for i in range(free.shape[0]):
@@ -788,7 +797,6 @@ def shape_info(x, ti, tf, fx, fv):
     S = H[_NT : _NT + nb, _NT : _NT + nb].copy()
     rhs = np.empty(m)
     Z = np.empty((nb, m))
-    ok = True
     for b in range(nb):  # Z[b] = A^-1 H[oth, beta_b] (one factorisation, reused)
         for i in range(m):
             rhs[i] = H[oth[i], _NT + b]
@@ -798,18 +806,22 @@ def shape_info(x, ti, tf, fx, fv):
                 return np.zeros((nb, nb))
         else:
             z = _chol_solve_factored(A, rhs)
-        Z[b] = z
+        for i in range(m):
+            Z[b, i] = z[i]
     for a in range(nb):
         for b in range(nb):
             v = 0.0
             for i in range(m):
                 v += H[oth[i], _NT + a] * Z[b, i]
             S[a, b] -= v
-    prec = fr[13]
     for a in range(nb):
         for b in range(nb):
             S[a, b] -= prec[a, b]
-    return 0.5 * (S + S.T)
+    out = np.empty((nb, nb))
+    for a in range(nb):
+        for b in range(nb):
+            out[a, b] = 0.5 * (S[a, b] + S[b, a])
+    return out
 
 
 @njit

@@ -45,6 +45,8 @@ from mocapd.fitting._jit import carray, njit, python_twin
 from mocapd.fitting.kinematics import (
     Kinematics,
     ShapeState,
+    _cp1,
+    _cp2,
     _exp_jr_kernel,
     _fk_pos,
     exp_and_right_jacobian,
@@ -140,6 +142,10 @@ _STAGES: tuple[tuple[int, ...], ...] = (
     (_J["l_elbow"], _J["r_elbow"], _J["l_ankle"], _J["r_ankle"]),
 )
 
+
+# A global bool that numba types as ``bool`` (a literal False argument would compile the
+# callee a second time, for the literal; the evaluation kernels pass a bool variable)
+_NO = np.bool_(False)
 
 # --- building blocks -----------------------------------------------------------
 @njit
@@ -787,10 +793,10 @@ def _hinge_apply(dr, Gp, L, d2, r, h, s_lo, s_hi):
     if not on:
         return L, np.zeros((n, 3)), np.zeros(n, dtype=np.bool_), False
     tau = _hinge_kernel(u, h, d, rr) * w
-    E = _exp_jr_kernel(u * tau.reshape(n, 1), False)[0]
+    E = _exp_jr_kernel(u * tau.reshape(n, 1), _NO)[0]
     Lt = np.empty((n, 3, 3))
     for i in range(n):
-        Lt[i] = _mm3(L[i], E[i])
+        _cp2(Lt[i], _mm3(L[i], E[i]))
     out, near = _log_kernel(Lt)
     return Lt, out, near, True
 
@@ -870,8 +876,8 @@ def _swing_one(a, b):
                 v = p * (np.pi / pn)
             elif s >= 1e-300:
                 v = cr * (ang / s)
-        aa[0] = v
-        R[0] = _exp_jr_kernel(v.reshape(1, 3), False)[0][0]
+        _cp1(aa[0], v)
+        _cp2(R[0], _exp_jr_kernel(v.reshape(1, 3), _NO)[0][0])
     return R[0], aa[0]
 
 
@@ -933,10 +939,10 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
         for i in range(P):
             kk = kab_idx[r, i]
             w_[0, i] = kab_w[r, i] * c[kk]
-            a_[0, i] = Xbar[kk]
-            b_[0, i] = X[kk]
+            _cp1(a_[0, i], Xbar[kk])
+            _cp1(b_[0, i], X[kk])
         R1, rank = _kabsch3(a_[0], b_[0], w_[0])
-        Rk[r] = R1
+        _cp2(Rk[r], R1)
         okk[r] = rank >= 2
         if not okk[r]:  # one vector: first -> farthest confident point
             first = -1
@@ -953,7 +959,7 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
                             bd = d
                             best = kk
             if best >= 0:
-                Rk[r] = _swing_one(Xbar[best] - Xbar[first], X[best] - X[first])[0]
+                _cp2(Rk[r], _swing_one(Xbar[best] - Xbar[first], X[best] - X[first])[0])
                 okk[r] = True
     # FILL: missing keypoints of a rigid set predicted from its Kabsch fit
     Xf = X.copy()
@@ -968,13 +974,16 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
             kk = kab_idx[r, i]
             w = kab_w[r, i] * c[kk]
             ws += w
-            mu += w * X[kk]
-            mub += w * Xbar[kk]
+            for cc in range(3):
+                mu[cc] += w * X[kk, cc]
+                mub[cc] += w * Xbar[kk, cc]
         for i in range(fill_idx.shape[1]):
             kk = fill_idx[r, i]
             if kk < 0 or c[kk] > 0:
                 continue
-            Xf[kk] = mu / ws + _mv3(Rk[r], Xbar[kk] - mub / ws)
+            rv = _mv3(Rk[r], Xbar[kk] - mub / ws)
+            for cc in range(3):
+                Xf[kk, cc] = mu[cc] / ws + rv[cc]
             cl[kk] = 1e-3
     G = np.empty((24, 3, 3))
     aa = np.zeros((24, 3))
@@ -986,27 +995,27 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
             r_t = r
     okt = okk[r_t]
     if ok0:
-        G[0] = Rk[0]
+        _cp2(G[0], Rk[0])
     elif okt:
-        G[0] = Rk[r_t]
+        _cp2(G[0], Rk[r_t])
     else:
-        G[0] = np.eye(3)
+        _cp2(G[0], np.eye(3))
     det[0] = ok0 or okt
     Ls = np.eye(3)
     rel = np.zeros(3)
     if okt and ok0:
         rel = _log_one(_mtm3(G[0], Rk[r_t])) / split.shape[0]
-        Ls = _exp_jr_kernel(rel.reshape(1, 3), False)[0][0]
+        Ls = _exp_jr_kernel(rel.reshape(1, 3), _NO)[0][0]
         for j in split:
             det[j] = True
     for j in split:
-        aa[j] = rel
-        G[j] = _mm3(G[parents[j]], Ls)
+        _cp1(aa[j], rel)
+        _cp2(G[j], _mm3(G[parents[j]], Ls))
     kab_local = np.zeros(24, dtype=np.bool_)
     for st in range(stage_kab.shape[0]):
         for n in range(oc_joint.shape[0]):
             if oc_stage[n] == st:
-                G[oc_joint[n]] = G[parents[oc_joint[n]]]
+                _cp2(G[oc_joint[n]], G[parents[oc_joint[n]]])
         for n in range(oc_joint.shape[0]):
             if oc_stage[n] != st:
                 continue
@@ -1043,8 +1052,8 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
             else:
                 L = np.eye(3)
                 av = np.zeros(3)
-            G[j] = _mm3(Gp, L)
-            aa[j] = av
+            _cp2(G[j], _mm3(Gp, L))
+            _cp1(aa[j], av)
             det[j] = good
         for jk in range(stage_kab.shape[1]):
             j = stage_kab[st, jk]
@@ -1052,13 +1061,13 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
                 continue
             for r in range(nk):
                 if kab_joint[r] == j:
-                    G[j] = Rk[r] if okk[r] else G[parents[j]]
+                    _cp2(G[j], Rk[r] if okk[r] else G[parents[j]])
                     det[j] = okk[r]
                     kab_local[j] = okk[r]
-    aa[0] = _log_one(G[0])
+    _cp1(aa[0], _log_one(G[0]))
     for j in range(1, 24):
         if kab_local[j]:
-            aa[j] = _log_one(_mtm3(G[parents[j]], G[j]))
+            _cp1(aa[j], _log_one(_mtm3(G[parents[j]], G[j])))
     # Procrustes scale and translation on the articulated model's keypoints
     # (the jac-free kinematics kernel, the signature Kinematics.forward warms: one compile)
     kp = _fk_pos(aa, o, q, parents, order, j_idx, kp_idx, cpair, p_pose, dO, dq, X.shape[0])[3]

@@ -142,6 +142,23 @@ def _skew(v: np.ndarray) -> np.ndarray:
 
 
 @njit
+def _cp1(d, s):
+    """``d[:] = s`` (1-D) in a plain loop: numba's array-into-slice assignment brings its
+    broadcasting and shape-error machinery (unicode formatting) into a kernel, seconds of
+    compile for what is a copy of three numbers."""
+    for i in range(d.shape[0]):
+        d[i] = s[i]
+
+
+@njit
+def _cp2(d, s):
+    """``d[:] = s`` (2-D) in plain loops (see :func:`_cp1`)."""
+    for i in range(d.shape[0]):
+        for j in range(d.shape[1]):
+            d[i, j] = s[i, j]
+
+
+@njit
 def _fk_kernel(theta, o, q, parents, order, j_idx, kp_idx, c, p_pose, dO, dq, n_kp, jac, jac_beta):
     """The whole forward pass (module docstring, steps 1-4) in compiled loops.
 
@@ -150,15 +167,15 @@ def _fk_kernel(theta, o, q, parents, order, j_idx, kp_idx, c, p_pose, dO, dq, n_
     dq (N, 3, B). -> R, G (24, 3, 3), g (24, 3), kp (n_kp, 3), J_theta (n_kp, 3, 72),
     J_beta (n_kp, 3, B) (empty when not asked)."""
     nj = theta.shape[0]
-    R, Mw = _exp_jr_kernel(theta, True)  # Mw: Jr, then G Jr
+    R, Mw = _exp_jr_kernel(theta, nj > 0)  # Mw: Jr, then G Jr (nj > 0: True, typed bool)
     G = np.empty((nj, 3, 3))
     g = np.empty((nj, 3))
     for jj in range(nj):
         j = order[jj]
         p = parents[j]
         if p < 0:
-            G[j] = R[j]
-            g[j] = o[j]
+            _cp2(G[j], R[j])
+            _cp1(g[j], o[j])
         else:
             for r in range(3):
                 for s in range(3):
@@ -219,7 +236,7 @@ def _fk_kernel(theta, o, q, parents, order, j_idx, kp_idx, c, p_pose, dO, dq, n_
             j = order[jj]
             p = parents[j]
             if p < 0:
-                dg[j] = dO[j]
+                _cp2(dg[j], dO[j])
             else:
                 for r in range(3):
                     for b_ in range(nb):

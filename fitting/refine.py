@@ -236,6 +236,7 @@ class Refiner:
         self._prior_pt = None  # (theta bytes, limit_terms result, active, r2): last step end
         self._fk_cache = None  # (key, FKState, prior terms, ...) of the last accepted LM state
         self.last_fk = None  # FKState of the state the last solve returned
+        self.last_info = None  # solve_lm(info=True): the shape information there
         # numpy mode (set_numpy): the reference path with no compiled kernel at all
         self._numpy = False
         # joints no keypoint moves (their Jacobian columns are zero): kept where they start,
@@ -264,8 +265,8 @@ class Refiner:
         """Run the fused kernels a solver uses once (numba compiles them, or loads them from
         its disk cache, on a first call: not on a live frame); leaves no state behind.
 
-        ``solver``: "lm" (:func:`_fused.lm_solve`), "adam" (:func:`_fused.adam_solve`) or
-        "all" (both); the shape information kernel too when the shape is fitted. The
+        ``solver``: "lm" (:func:`_fused.lm_solve`), "adam" (:func:`_fused.adam_solve`, and
+        lm_solve, which computes the shape information) or "all" (both). The
         reference paths (``*_reference``, :meth:`evaluate`) are never warmed: they compile
         on their first call (tests, tools)."""
         if solver not in ("lm", "adam", "all"):
@@ -273,13 +274,12 @@ class Refiner:
         fd = FrameData(np.zeros((N_KP, 3)), np.ones(N_KP))
         x = self.pack(FitState(np.full((N_JOINTS, 3), 0.1), np.zeros(self.nb), 1.0, np.zeros(3)))
         st = self.unpack(x)
-        if solver in ("lm", "all"):
-            self.solve_lm(st, fd, iters=1)
+        # (the shape information is lm_solve with no iteration: compiled by either)
+        self.solve_lm(st, fd, iters=1, info=True)
         if solver in ("adam", "all"):
             self.solve_adam(st, fd, iters=1)
-        self.shape_information(st, fd)
         self._last_fk = self._last_eval = None
-        self.last_fk = None
+        self.last_fk = self.last_info = None
 
     def set_numpy(self, on: bool) -> None:
         """Numpy mode on / off: :meth:`evaluate` (and so the ``*_reference`` solvers and
@@ -514,17 +514,22 @@ class Refiner:
         return 0.5 * (S + S.T)
 
     def solve_lm(self, init: FitState, fd: FrameData, iters: int = 5, lam: float = 1e-2,
-                 max_step: float = 0.3, tol: float = 0.0):  # fmt: skip
+                 max_step: float = 0.3, tol: float = 0.0, info: bool = False):  # fmt: skip
         """Levenberg-Marquardt from ``init``; returns (FitState, RefineInfo).
 
         :meth:`solve_lm_reference`'s algorithm as one compiled call
         (:func:`mocapd.fitting._fused.lm_solve`); ``last_fk`` holds the returned state's
-        model-space keypoints and joints (``R``/``G`` not kept)."""
+        model-space keypoints and joints (``R``/``G`` not kept). With ``info`` (and a fitted
+        shape) ``last_info`` holds :meth:`shape_information` at the returned state, computed
+        in the same call (else None)."""
         x0 = self.pack(init)
         bf = init.betas
-        x, c0, cost, acc, kp, gj = _fused.lm_solve(x0, *self._fused_args(fd, bf), int(iters),
-                                                   float(lam), float(max_step), float(tol))  # fmt: skip
+        x, c0, cost, acc, kp, gj, S = _fused.lm_solve(
+            x0, *self._fused_args(fd, bf), int(iters), float(lam), float(max_step), float(tol),
+            bool(info),
+        )  # fmt: skip
         self.last_fk = FKState(None, None, gj, kp)
+        self.last_info = S if (info and self.fit_shape) else None
         return self.unpack(x, bf), RefineInfo(iters, c0, cost, acc)
 
     def solve_adam(self, init: FitState, fd: FrameData, iters: int = 100, lr: float = 0.02,

@@ -198,6 +198,7 @@ class StreamingFitter:
         self._n_shape = 0
         self._shape_prec = self.cfg.w_shape * np.eye(self.refiner.nb)
         self._shape_fixed = not self.cfg.fit_shape
+        self._info = None  # (state, its shape information) from the last LM solve
 
     @property
     def betas(self) -> np.ndarray:
@@ -215,9 +216,13 @@ class StreamingFitter:
         if c.iters <= 0:
             return init, None
         ref = self._refiner_fixed if (self._shape_fixed and self._refiner_fixed) else self.refiner
-        if c.solver == "lm":
-            solve = ref.solve_lm_reference if self._numpy else ref.solve_lm
-            st = solve(init, fd, iters=c.iters, tol=LM_TOL)[0]
+        if c.solver == "lm" and not self._numpy:
+            # the shape information at the solution in the same call, while the shape is fitted
+            want = ref is self.refiner and not self._shape_fixed
+            st = ref.solve_lm(init, fd, iters=c.iters, tol=LM_TOL, info=want)[0]
+            self._info = (st, ref.last_info) if want else None
+        elif c.solver == "lm":
+            st = ref.solve_lm_reference(init, fd, iters=c.iters, tol=LM_TOL)[0]
         else:
             solve = ref.solve_adam_reference if self._numpy else ref.solve_adam
             st = solve(init, fd, iters=c.iters, lr=c.lr)[0]
@@ -290,8 +295,15 @@ class StreamingFitter:
         posterior so far as prior), precision += the frame's shape information."""
         if self._shape_fixed or self.cfg.iters <= 0:
             return
-        info = self.refiner.shape_information_reference if self._numpy else self.refiner.shape_information
-        self._shape_prec = self._shape_prec + info(st, fd)
+        have = self._info
+        if have is not None and have[0] is st and have[1] is not None:
+            S = have[1]  # computed by the solve that returned st (same frame data)
+        elif self._numpy:
+            S = self.refiner.shape_information_reference(st, fd)
+        else:
+            S = self.refiner.shape_information(st, fd)
+        self._info = None
+        self._shape_prec = self._shape_prec + S
         self._betas = st.betas.copy()
         self._n_shape += 1
         if self._n_shape >= self.shape_frames:

@@ -158,8 +158,9 @@ def test_python_twin_matches_kernel():
     np.testing.assert_allclose(A @ x2, b, atol=1e-10)
     # callees are twins, not dispatchers
     assert tw.__globals__ is not _fused._cholesky_solve.py_func.__globals__
-    sh = python_twin(_fused.shape_info)
-    assert not hasattr(sh.__globals__["_evaluate"], "overloads")
+    lm = python_twin(_fused.lm_solve)
+    assert not hasattr(lm.__globals__["_evaluate"], "overloads")
+    assert python_twin(np.sum) is np.sum  # not a kernel: itself
 
 
 def test_warm_verb_prints_cache_and_time(capsys):
