@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mocapd.fitting import _fused
-from mocapd.fitting._jit import carray, njit, python_twin
+from mocapd.fitting._jit import carray, njit
 from mocapd.fitting.kinematics import FKState, Kinematics
 from mocapd.fitting.prior import PosePrior
 from mocapd.fitting.types import N_JOINTS, N_KP
@@ -145,6 +145,47 @@ def _normal_eq(Jt, Jb, kp, X, sel, wq3, s, t, n_params, i_s, has3, Ks, Rs, ts, u
     else:
         H = np.zeros((0, 0))
     return cost, H, g
+
+
+def _normal_eq_numpy(Jt, Jb, kp, X, sel, wq3, s, t, n_params, i_s, has3, Ks, Rs, ts, uvs,
+                     vconf, w_2d, hess):  # fmt: skip
+    """:func:`_normal_eq` in vectorised numpy (the numpy path: no compile, ~0.1 ms): the same
+    rows in the same order (L3D rows per selected keypoint, then each view's)."""
+    n = sel.shape[0]
+    nt = Jt.shape[2]
+    nb = Jb.shape[2] if Jb.shape[0] > 0 else 0
+    Jsel = np.zeros((n, 3, n_params))  # d(s kp + t)/dx of the selected keypoints
+    Jsel[:, :, :nt] = s * Jt[sel]
+    if nb:
+        Jsel[:, :, nt : nt + nb] = s * Jb[sel]
+    Jsel[:, :, i_s] = kp[sel]
+    Jsel[:, :, i_s + 1 : i_s + 4] = np.eye(3)
+    P = s * kp[sel] + t  # (n, 3)
+    Jr, rr = [], []
+    if has3:
+        Jr.append((Jsel * wq3[:, None, None]).reshape(3 * n, n_params))
+        rr.append(((P - X[sel]) * wq3[:, None]).ravel())
+    for v in range(Ks.shape[0]):
+        cf = vconf[v, sel]
+        q = np.nonzero(cf > 0)[0]
+        if not q.size:
+            continue
+        K, R = Ks[v], Rs[v]
+        h = (P[q] @ R.T + ts[v]) @ K.T  # (m, 3)
+        front = h[:, 2] > 1e-6
+        hz = np.where(front, h[:, 2], 1.0)
+        wq = np.where(front, np.sqrt(w_2d * cf[q]), 0.0)
+        u = h[:, :2] / hz[:, None]
+        rr.append(((u - uvs[v, sel[q]]) * wq[:, None]).ravel())
+        # M = (wq / hz) (K[:2] - u K[2]) R: (m, 2, 3)
+        M = (K[None, :2, :] - u[:, :, None] * K[None, 2:3, :]) @ R
+        M *= (wq / hz)[:, None, None]
+        Jr.append((M @ Jsel[q]).reshape(2 * q.size, n_params))
+    Jd = np.concatenate(Jr) if Jr else np.zeros((0, n_params))
+    r = np.concatenate(rr) if rr else np.zeros(0)
+    g = Jd.T @ r
+    H = Jd.T @ Jd if hess else np.zeros((0, 0))
+    return float(r @ r), H, g
 
 
 @dataclass
@@ -283,9 +324,9 @@ class Refiner:
 
     def set_numpy(self, on: bool) -> None:
         """Numpy mode on / off: :meth:`evaluate` (and so the ``*_reference`` solvers and
-        :meth:`shape_information_reference`) then run on numpy and plain-Python twins of the
-        kernels (:func:`mocapd.fitting._jit.python_twin`) only, never compiling: the live
-        fitter's path while the kernels compile in the background (a few ms a frame)."""
+        :meth:`shape_information_reference`) then run on numpy only (forward_numpy,
+        limit_terms_numpy, :func:`_normal_eq_numpy`), never compiling: the live fitter's path
+        while the kernels compile in the background (a few ms a frame)."""
         self._numpy = bool(on)
         self._fk_cache = None
         self._shape_cache = None
@@ -349,7 +390,7 @@ class Refiner:
         has3 = self.w_3d > 0 and sel.size > 0
         if jac:  # data terms and their normal equations: one compiled kernel
             xc, vk = self._views(fd, views)
-            cost, H, g = (python_twin(_normal_eq) if self._numpy else _normal_eq)(
+            cost, H, g = (_normal_eq_numpy if self._numpy else _normal_eq)(
                 st.J_theta, st.J_beta if self.fit_shape else self._no_beta, st.kp, xc, sel,
                 wq3, float(s), t, self.n_params, self._i_s, has3, *vk, self.w_2d, hess,
             )  # fmt: skip

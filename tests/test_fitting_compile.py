@@ -178,3 +178,32 @@ def test_warm_verb_prints_cache_and_time(capsys):
     assert f"numba cache: {cache_location()}" in out
     assert "KAMA, lm, shape information" in out and " s " in out
     assert cli_warm.main(p.parse_args(["--config", "/nonexistent.toml"])) == 2
+
+
+@pytest.mark.parametrize("has3, hess, nb", [(True, True, 10), (False, True, 10), (True, False, 0)])
+def test_normal_eq_numpy_matches_kernel(has3, hess, nb):
+    from mocapd.fitting.refine import _normal_eq, _normal_eq_numpy
+
+    rng = np.random.default_rng(5)
+    n_params = 72 + nb + 4
+    Jt = rng.normal(size=(26, 3, 72))
+    Jb = rng.normal(size=(26, 3, nb)) if nb else np.zeros((0, 3, 10))
+    kp = rng.normal(0, 0.5, (26, 3))
+    X = kp + rng.normal(0, 0.01, (26, 3))
+    sel = np.array([k for k in range(26) if k % 5 != 2], dtype=np.int64)
+    wq3 = rng.uniform(1, 20, sel.size)
+    s, t = 1.1, np.array([0.1, 0.9, 3.5])
+    nv = 2
+    Ks = np.stack([np.array([[1000.0, 0, 500], [0, 1000, 400], [0, 0, 1]])] * nv)
+    Rs = np.stack([np.eye(3), np.array([[0.0, 0, 1], [0, 1, 0], [-1, 0, 0]])])
+    ts = np.array([[0.0, 0, 0], [-3.5, 0, 4.0]])
+    uvs = rng.uniform(0, 1000, (nv, 26, 2))
+    vconf = rng.uniform(0, 1, (nv, 26)) * (rng.uniform(size=(nv, 26)) > 0.3)
+    args = (Jt, Jb, kp, X, sel, wq3, s, t, n_params, 72 + nb, has3, Ks, Rs, ts, uvs, vconf, 1.0,
+            hess)  # fmt: skip
+    c1, H1, g1 = _normal_eq(*args)
+    c2, H2, g2 = _normal_eq_numpy(*args)
+    np.testing.assert_allclose(c2, c1, rtol=1e-12)
+    np.testing.assert_allclose(g2, g1, rtol=1e-10, atol=1e-8)
+    assert H2.shape == H1.shape
+    np.testing.assert_allclose(H2, H1, rtol=1e-10, atol=1e-8)
