@@ -33,7 +33,7 @@ import numba
 import numpy as np
 
 from mocapd.fitting._jit import njit
-from mocapd.fitting.kinematics import _cp1, _cp2, _exp_jr_kernel
+from mocapd.fitting.kinematics import _cp2, _exp_jr_kernel
 from mocapd.fitting.prior import _limit_kernel
 
 __all__ = ["build_tables", "evaluate", "lm_solve", "adam_solve"]
