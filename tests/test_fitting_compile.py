@@ -3,6 +3,7 @@ until the kernels are ready, then switches; "wait" compiles first. Python twins 
 
 from __future__ import annotations
 
+import logging
 import subprocess
 import sys
 import textwrap
@@ -55,13 +56,14 @@ def _held(monkeypatch):
 
 
 @pytest.mark.parametrize("solver", ["lm", "adam"])
-def test_background_fits_on_numpy_path_then_switches(toy, monkeypatch, solver):
+def test_background_fits_on_numpy_path_then_switches(toy, monkeypatch, caplog, solver):
     cfg = FittingConfig(iters=5, solver=solver)
     frames = _frames(toy, 10)
     ref = StreamingFitter(toy, cfg)  # compile = "wait"
     assert ref.path == "compiled" and ref.wait_compiled(0)
     want = [ref.fit(k) for k in frames]
     gate = _held(monkeypatch)
+    caplog.set_level(logging.INFO, logger="mocapd.fitting.streaming")
     f = StreamingFitter(toy, cfg, compile="background")
     assert f.path == "numpy" and not f.wait_compiled(0)
     got = [f.fit(k) for k in frames[:6]]
@@ -83,6 +85,7 @@ def test_background_fits_on_numpy_path_then_switches(toy, monkeypatch, solver):
         assert f.path == "compiled"
         np.testing.assert_allclose(p.pose_aa, q.pose_aa, atol=tol)
         np.testing.assert_allclose(p.keypoints_m, q.keypoints_m, atol=ktol)
+    assert caplog.text.count("switched from the numpy path") == 1  # logged once
 
 
 def test_background_compile_failure_stays_on_numpy(toy, monkeypatch, caplog):
