@@ -512,6 +512,24 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
     return cost, act
 
 
+@numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
+def _chol_solve_factored(L, rhs):
+    """Solve with the lower factor :func:`_cholesky_solve` left in L."""
+    m = L.shape[0]
+    y = rhs.copy()
+    for i in range(m):
+        s = y[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    for i in range(m - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, m):
+            s -= L[k, i] * y[k]
+        y[i] = s / L[i, i]
+    return y
+
+
 # The Cholesky factor's dot products may be reassociated (SIMD): rounding-level differences
 # only, 17 instead of 44 us for the 86 x 86 system; no other fast-math assumption (a NaN or
 # non-positive pivot is still caught).
@@ -534,18 +552,7 @@ def _cholesky_solve(A, rhs):
             for k in range(j):
                 s -= A[i, k] * A[j, k]
             A[i, j] = s * inv
-    y = rhs.copy()
-    for i in range(m):
-        s = y[i]
-        for k in range(i):
-            s -= A[i, k] * y[k]
-        y[i] = s / A[i, i]
-    for i in range(m - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, m):
-            s -= A[k, i] * y[k]
-        y[i] = s / A[i, i]
-    return y, True
+    return _chol_solve_factored(A, rhs), True
 
 
 @njit
@@ -824,19 +831,3 @@ def _schur_info(H, free, nb, prec):
     return out
 
 
-@njit
-def _chol_solve_factored(L, rhs):
-    """Solve with the lower factor :func:`_cholesky_solve` left in L."""
-    m = L.shape[0]
-    y = rhs.copy()
-    for i in range(m):
-        s = y[i]
-        for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    for i in range(m - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, m):
-            s -= L[k, i] * y[k]
-        y[i] = s / L[i, i]
-    return y

@@ -181,5 +181,8 @@ def test_shape_prior_counts_once_per_person(toy):
     e_stream = kp_err(p.betas)
     e_frame = kp_err(np.median(per_frame, axis=0))
     assert e_stream < 0.9 * e_frame < 0.9 * kp_err(np.zeros(10))
-    # the posterior precision grew by the frames' information (beyond w_shape I)
-    assert np.linalg.eigvalsh(f.shape_precision).min() > cfg.w_shape
+    # the posterior precision grew by the frames' information: never below w_shape I (the
+    # information added is positive semi-definite; a shape direction the keypoints do not see
+    # stays at w_shape, to rounding) and well above it where the keypoints do see the shape
+    ev = np.linalg.eigvalsh(f.shape_precision)
+    assert ev.min() > cfg.w_shape - 1e-9 and ev.max() > 2 * cfg.w_shape
