@@ -159,6 +159,9 @@ class _StatsCollector:
             st.add_metric([name], 1.0 if (tr.get("state") or "none") == name else 0.0)
         yield st
         yield CounterMetricFamily("mocapd_poses_published", "poses handed to the sinks", value=s.get("published", 0))
+        if s.get("fit_path") in ("compiled", "numpy"):
+            yield GaugeMetricFamily("mocapd_fit_compiled", "1 when the fit runs on the compiled kernels, 0 while "
+                                    "they compile (numpy path)", value=1.0 if s["fit_path"] == "compiled" else 0.0)
         sk = GaugeMetricFamily("mocapd_sink_stat", "numeric statistics of each sink", labels=["sink", "stat"])
         for name, d in s.get("sinks", {}).items():
             for key, val in (d or {}).items():
