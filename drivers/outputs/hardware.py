@@ -398,6 +398,7 @@ class OdriveDriver(_CanDriver):
         self._seen: dict[int, float] = {}
         self._since: float | None = None  # sink time of the first poll after open / enable
         self._enabled = False
+        self.nodes = tuple(sorted({int(i) for i in self.index}))  # fixed for the driver's life
 
     def frames(self, commands):
         return [(odrive.arbitration_id(int(i), odrive.SET_INPUT_POS), odrive.set_input_pos(float(v)), False)
@@ -447,10 +448,6 @@ class OdriveDriver(_CanDriver):
                     and now - self._since > self.timeout):
                 raise DeviceIOError(f"{where} {n} is in {hb.state_name}, not closed loop, "
                                     f"{now - self._since:.2f} s after it was asked")
-
-    @property
-    def nodes(self) -> list[int]:
-        return [int(i) for i in self.index]
 
 
 class CubemarsDriver(_CanDriver):
