@@ -19,7 +19,9 @@ Times are per frame, CPU time of this thread (``time.thread_time``), p50 / p99 m
 SMPLify-style baseline (rest-pose start, 100 Adam iterations, the same losses) runs in the
 same process on the same compiled kernels as ours (the fused gradient-only evaluation:
 reverse-mode shape gradient, no J^T J), so the speed ratio compares algorithms, not
-implementations. The motions are "one person, random shape": a sequence keeps one shape
+implementations; it is also run to equal error (more iterations, three learning rates; the
+cheapest setting that matches KAMA + LM's MPJPE-24 at 20 mm noise is the one compared), since
+100 iterations leave it at about twice our error. The motions are "one person, random shape": a sequence keeps one shape
 (the streaming fitter's shape posterior and ``mocapd fit``'s one ``betas`` are measured on
 them). The last lines say which of the issue's targets are met.
 
@@ -176,6 +178,34 @@ def timed(fn, *args, **kw):
     return r, (time.thread_time() - t0) * 1e3
 
 
+# The baseline run to equal error: its iteration counts and Adam learning rates (the
+# cheapest setting that reaches our error is the one compared; lr 0.02 is the fixed row's).
+SWEEP_ITERS = (100, 200, 300, 500, 700, 1000, 1500, 2000, 3000)
+SWEEP_LRS = (0.02, 0.05, 0.1, 0.2)
+
+
+def baseline_to_equal_error(body, kama, ref, kp, conf, gt, goal_mm: float):
+    """The SMPLify-style baseline (rest start, Adam, same losses) with more iterations: for
+    each learning rate, the fewest of SWEEP_ITERS whose mean MPJPE-24 is <= goal_mm.
+    -> list of (lr, iters, MPJPE-24 mm, p50 ms, reached); one row per lr (the last tried
+    when none reached the goal)."""
+    out = []
+    for lr in SWEEP_LRS:
+        for n in SWEEP_ITERS:
+            errs, tms = [], []
+            for i in range(len(kp)):
+                fd = FrameData(kp[i], conf[i])
+                (s, _), t = timed(lambda x, c, f, n=n, lr=lr: ref.solve_adam(smplify_init(kama, x, c), f, n,
+                                                                         lr=lr), kp[i], conf[i], fd)  # fmt: skip
+                errs.append(metrics(body, gt[i], s, with_vertices=False)["mpjpe"] * 1000)
+                tms.append(t)
+            row = (lr, n, float(np.mean(errs)), float(np.percentile(tms, 50)), np.mean(errs) <= goal_mm)
+            if row[4] or n == SWEEP_ITERS[-1]:
+                out.append(row)
+                break
+    return out
+
+
 def run(body, frames: int, seed: int, iters: int):
     rng = np.random.default_rng(seed)
     kama = Kama(body)
@@ -226,7 +256,11 @@ def run(body, frames: int, seed: int, iters: int):
             rows.append(
                 (label, name, m, np.percentile(tms[name], 50), np.percentile(tms[name], 99))
             )
-    return rows
+        if label == "20 mm":  # the baseline given as many iterations as it needs to match us
+            goal = next(r[2]["mpjpe"] for r in rows if r[:2] == (label, f"KAMA+LM{iters}"))
+            gt = [(th[i], be[i], tr[i]) for i in range(frames)]
+            sweep = baseline_to_equal_error(body, kama, ref, kp, conf, gt, goal)
+    return rows, sweep
 
 
 def run_streaming(body, n_seq: int, T: int, seed: int, iters: int):
@@ -389,7 +423,7 @@ def _yes(ok: bool) -> str:
     return "MET" if ok else "NOT MET"
 
 
-def report_targets(by: dict, iters: int, stream: bool) -> None:
+def report_targets(by: dict, iters: int, stream: bool, sweep=None) -> None:
     """The issue's targets against this run's table."""
     lm = f"KAMA+LM{iters}"
     base = by[("20 mm", "SMPLify-Adam100")]
@@ -422,6 +456,23 @@ def report_targets(by: dict, iters: int, stream: bool) -> None:
         print(f"  {label}: p50 {r[3]:.3f} ms (<= 1 ms: {_yes(r[3] <= 1.0)}); baseline p50 {b[3]:.3f} ms "
               f"-> {ratio:.1f}x (>= 30x: {_yes(ratio >= 30)}) at MPJPE-24 {r[2]['mpjpe']:.1f} vs "
               f"{b[2]['mpjpe']:.1f} mm (equal or better: {_yes(ok_err)})")  # fmt: skip
+    if sweep:
+        r = by[("20 mm", lm)]
+        print(f"  at equal error (the baseline run until its MPJPE-24 <= {lm}'s {r[2]['mpjpe']:.1f} mm):")
+        for lr, n, err, p50, ok in sweep:
+            what = f"reached at {n} iterations" if ok else f"not reached in {n} iterations"
+            ratio = p50 / r[3]
+            print(f"    lr {lr:g}: {what}, MPJPE-24 {err:.1f} mm, p50 {p50:.2f} ms -> {lm} is "
+                  f"{'' if ok else '> '}{ratio:.0f}x faster")  # fmt: skip
+        best = min((x for x in sweep if x[4]), key=lambda x: x[3], default=None)
+        if best is None:
+            low = max(x[3] for x in sweep) / r[3]
+            print(f"  >= 30x at equal error: the baseline never reached it; > {low:.0f}x -> "
+                  f"{_yes(low >= 30)}")  # fmt: skip
+        else:
+            ratio = best[3] / r[3]
+            print(f"  >= 30x at equal error ({lm} vs the cheapest baseline setting, lr {best[0]:g}, "
+                  f"{best[1]} iterations): {ratio:.0f}x -> {_yes(ratio >= 30)}")  # fmt: skip
 
 
 def main(argv=None) -> int:
@@ -445,12 +496,12 @@ def main(argv=None) -> int:
     print(f"# body {body.name!r} (V={body.n_vertices}); {a.frames} frames per condition; "
           f"LM iters {iters}; 1 thread; CPU time per frame; machine: {os.cpu_count()} cpus, "
           f"load {load:.1f}, a 3x3 numpy matmul takes {ref_us:.2f} us here")  # fmt: skip
-    rows = run(body, a.frames, a.seed, iters)
+    rows, sweep = run(body, a.frames, a.seed, iters)
     if not a.no_stream:
         rows += run_streaming(body, 3, 40, a.seed, iters)
     print_table(rows)
     by = {(r[0], r[1]): r for r in rows}
-    report_targets(by, iters, not a.no_stream)
+    report_targets(by, iters, not a.no_stream, sweep)
     if a.real:
         run_real(body, a.real)
     return 0
