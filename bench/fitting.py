@@ -393,6 +393,12 @@ def fit_demo(body, cams, names, uv, w, X, C, w_2d: float):
     return np.concatenate(e3), np.concatenate(e2), np.array(tt), p
 
 
+def proportions(body, betas, scale) -> tuple[float, float]:
+    """(stature, T-pose arm span) in metres of the fitted body (rest pose, scaled)."""
+    V = body.vertices(np.zeros((1, 72)), betas)[0] * scale
+    return float(np.ptp(V[:, 1])), float(np.ptp(V[:, 0]))
+
+
 def run_real(body, n_frames: int) -> None:
     cams, names, uv, w, X, C = demo_keypoints(n_frames)
     e_tri = []
@@ -406,7 +412,8 @@ def run_real(body, n_frames: int) -> None:
         e3, e2, tt, p = fit_demo(body, cams, names, uv, w, X, C, w2)
         print(f"  stream LM (w_2d={w2:g}): 3D residual median {1e3 * np.median(e3):.1f} mm, "
               f"reprojection median {np.median(e2):.1f} px, p50 {np.median(tt):.2f} ms, "
-              f"scale {p.scale:.3f}")  # fmt: skip
+              f"scale {p.scale:.3f}, |beta| max {np.abs(p.betas).max():.1f}, stature %.2f m, arm span "
+              f"%.2f m" % proportions(body, p.betas, p.scale))  # fmt: skip
 
 
 def print_table(rows):

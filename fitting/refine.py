@@ -204,13 +204,17 @@ class FitState:
 @dataclass
 class View:
     """One camera for L2D: K (3, 3); R (3, 3), t (3,) from the keypoints' frame to
-    the camera; uv (26, 2) observed pixels, already undistorted; conf (26,)."""
+    the camera; uv (26, 2) observed pixels, already undistorted; conf (26,); weight: the
+    view's factor on ``w_2d`` (its squared residuals count ``w_2d * weight * conf``;
+    :func:`mocapd.fitting.streaming.views_for` sets it so that L2D is in crop pixels,
+    averaged over the views)."""
 
     K: np.ndarray
     R: np.ndarray
     t: np.ndarray
     uv: np.ndarray
     conf: np.ndarray
+    weight: float = 1.0
 
 
 @dataclass
@@ -409,7 +413,7 @@ class Refiner:
                 front = h[:, 2] > 1e-6
                 hz = np.where(front, h[:, 2], 1.0)
                 u = h[:, :2] / hz[:, None]
-                wq = np.sqrt(self.w_2d * v.conf[sel[vs]]) * front
+                wq = np.sqrt(self.w_2d * v.weight * v.conf[sel[vs]]) * front
                 rs.append(((u - v.uv[sel[vs]]) * wq[:, None]).ravel())
             r_d = np.concatenate(rs) if rs else np.zeros(0)
             cost = float(r_d @ r_d)
@@ -487,7 +491,7 @@ class Refiner:
                 np.array([v.R for v in views], dtype=np.float64).reshape(nv, 3, 3),
                 np.array([v.t for v in views], dtype=np.float64).reshape(nv, 3),
                 np.array([v.uv for v in views], dtype=np.float64).reshape(nv, n, 2),
-                np.array([v.conf for v in views], dtype=np.float64).reshape(nv, n),
+                np.array([v.weight * v.conf for v in views], dtype=np.float64).reshape(nv, n),
             )  # fmt: skip
             c = (views, carray(fd.x), vk)
             fd._views_cache = c

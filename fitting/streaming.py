@@ -50,6 +50,12 @@ SHAPE_FRAMES = 30
 # LM stops early when an accepted step lowers the cost by less than this fraction (a warm
 # start often converges in 2-3 iterations; same accuracy on bench/fitting.py's motions).
 LM_TOL = 0.01
+# L2D's pixel unit: the keypoint regressor's input crop, as the paper's 2D keypoints are (the
+# perception's landmark model sees the person in a 256-px square ROI that is 1.25x the
+# person's extent). So the balance between L2D and the priors and L3D does not depend on a
+# camera's resolution or on how far away the person stands.
+L2D_CROP_PX = 256.0
+L2D_ROI_ENLARGE = 1.25
 
 
 def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
@@ -60,7 +66,14 @@ def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
     A 2D keypoint farther than ``gate_frac`` x the image's long side (50 px when the
     camera has no image size) from the projection of its own 3D keypoint is not used:
     views that the triangulation outvoted (a left/right swap, a wrong person) must not
-    pull the fit. 2D confidences at or below ``min_conf`` count as missing."""
+    pull the fit. 2D confidences at or below ``min_conf`` count as missing.
+
+    Each view's ``weight`` makes L2D the mean over the views of the squared residuals in
+    crop pixels (:data:`L2D_CROP_PX` across :data:`L2D_ROI_ENLARGE` x the person's extent
+    in that view, from the projected 3D keypoints): the paper's one-view L2D in its
+    regressor's pixels, whatever the cameras' resolution, the person's distance or the
+    number of views (the 3D keypoints are the triangulation of these same views; summing
+    L2D over them would let each added camera outweigh L3D and the priors once more)."""
     if not cameras or kp.uv_px is None or not kp.cameras:
         return []
     if kp.frame == "world":
@@ -89,7 +102,15 @@ def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
         side = max(cam.size_wh)
         gate = gate_frac * side if side > 64 else 50.0
         conf = np.where(have3d & ~(d <= gate), 0.0, conf)
-        views.append(View(cam.K, R, t, uv_u, conf))
+        if not (conf > 0).any():
+            continue
+        seen = have3d & np.isfinite(z)
+        pts = h[seen, :2] / z[seen, None] if np.count_nonzero(seen) >= 2 else uv_u[conf > 0]
+        extent = float((pts.max(0) - pts.min(0)).max()) if len(pts) >= 2 else 0.0
+        unit = L2D_CROP_PX / (L2D_ROI_ENLARGE * max(extent, 1.0)) if extent > 0 else 1.0
+        views.append(View(cam.K, R, t, uv_u, conf, unit * unit))
+    for v in views:
+        v.weight /= len(views)
     return views
 
 

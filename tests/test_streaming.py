@@ -118,6 +118,51 @@ def test_l2d_with_cameras_in_world_frame(toy):
     assert e2 < 0.5 * e3
 
 
+def _scene_views(toy, f_px, size_wh, n_views, noise_px, dist_m=3.5):
+    """One posed person seen by n_views identical cameras (focal f_px, image size_wh) at
+    dist_m, 2D keypoints off by a fixed pattern of noise_px pixels: -> (kp, cameras)."""
+    th, trans = _motion(1, seed=8)
+    trans = trans[0] + [0.0, 0.0, dist_m - 3.5]
+    xyz = toy.keypoints(th[0], None, trans)[0]
+    w, h = size_wh
+    cam = CameraModel("c", K=[[f_px, 0, w / 2], [0, f_px, h / 2], [0, 0, 1]], dist=np.zeros(5),
+                      size_wh=size_wh, R=np.eye(3), t=[0, 0, 0])  # fmt: skip
+    off = np.random.default_rng(8).normal(size=(26, 2))
+    uv = cam.project(xyz) + noise_px * off
+    names = tuple(f"c{i}" for i in range(n_views))
+    cams = {n: cam for n in names}
+    kp = Keypoints3D(timestamp_ns=0, xyz_m=xyz, conf=np.ones(26), frame="world", cameras=names,
+                     uv_px=np.repeat(uv[None], n_views, 0), uv_conf=np.ones((n_views, 26)))  # fmt: skip
+    return kp, cams
+
+
+def test_l2d_unit_does_not_depend_on_resolution_distance_or_view_count(toy):
+    """L2D is in crop pixels averaged over the views (views_for's weights): the same 2D
+    error in the person's own scale gives the same fit at 2x the resolution, at twice the
+    distance, and with the view counted three times. (Raw pixel sums would weigh L2D 4x
+    more at 2x the resolution and 3x more with three views.)"""
+    cfg = FittingConfig(iters=8, solver="lm")
+    kp, cams = _scene_views(toy, 800.0, (1280, 720), 1, 6.0)
+    (v1,) = views_for(kp, cams)
+    base = StreamingFitter(toy, cfg).fit(kp, cams)
+    # the unit: 256 crop pixels across 1.25x the person's extent in the view
+    h = (kp.xyz_m @ v1.R.T + v1.t) @ v1.K.T
+    ext = np.ptp(h[:, :2] / h[:, 2:], axis=0).max()
+    assert v1.weight == pytest.approx((256.0 / (1.25 * ext)) ** 2)
+    for f_px, size, n, noise, dist in ((1600.0, (2560, 1440), 1, 12.0, 3.5),  # 2x resolution
+                                       (1600.0, (2560, 1440), 1, 6.0, 7.0),  # 2x distance
+                                       (800.0, (1280, 720), 3, 6.0, 3.5)):  # 3 views
+        kp2, cams2 = _scene_views(toy, f_px, size, n, noise, dist)
+        vs = views_for(kp2, cams2)
+        h = (kp2.xyz_m @ vs[0].R.T + vs[0].t) @ vs[0].K.T
+        ext2 = np.ptp(h[:, :2] / h[:, 2:], axis=0).max()
+        assert len(vs) == n and sum(v.weight for v in vs) == pytest.approx((256.0 / (1.25 * ext2)) ** 2)
+        p = StreamingFitter(toy, cfg).fit(kp2, cams2)
+        if dist == 3.5:  # same 3D scene: the same fit
+            np.testing.assert_allclose(p.pose_aa, base.pose_aa, atol=1e-6)
+            np.testing.assert_allclose(p.keypoints_m, base.keypoints_m, atol=1e-7)
+
+
 def test_shape_is_estimated_then_fixed(toy, monkeypatch):
     import mocapd.fitting.streaming as sm
 
