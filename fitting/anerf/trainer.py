@@ -371,7 +371,9 @@ class ANeRFTrainer:
         self.opt_pose.load_state_dict(st["opt_pose"])
         for p, g in zip((self.rot6d, self.trans), st["pose_grad"], strict=False):
             p.grad = None if g is None else g.clone()
-        self.gen.set_state(st["gen"].cpu() if self.dev.type == "cpu" else st["gen"])
+        # a generator's state is a CPU ByteTensor for every device (a CUDA generator refuses
+        # one on the GPU, where map_location put it)
+        self.gen.set_state(st["gen"].cpu())
         self.step = int(st["step"])
         self.pose_active_from = None if st["pose_active_from"] < 0 else int(st["pose_active_from"])
         self.ema_psnr = float(st["ema_psnr"])
