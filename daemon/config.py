@@ -90,7 +90,7 @@ class FittingConfig(Section):
     iters: int = Field(5, ge=0, description="refinement iterations per frame (0 = KAMA only)")
     solver: Literal["adam", "lm"] = Field("lm", description="refinement solver: lm (Levenberg-Marquardt, default: wins bench/fitting.py) or adam (the paper's)")
     lr: float = Field(0.02, gt=0, description="Adam learning rate")
-    w_2d: float = Field(1.0, ge=0, description="weight of the 2D reprojection term L2D")
+    w_2d: float = Field(1.0, ge=0, description="weight of the 2D reprojection term L2D (squared pixels of a 256-px crop framing 1.25x the person, mean over the views)")
     w_3d: float = Field(500.0, ge=0, description="weight of the 3D keypoint term L3D")
     w_pose: float = Field(5.0, ge=0, description="weight of the pose prior Lpose")
     w_shape: float = Field(4.78, ge=0, description="weight of the shape prior Lshape")
