@@ -53,9 +53,15 @@ LM_TOL = 0.01
 # L2D's pixel unit: the keypoint regressor's input crop, as the paper's 2D keypoints are (the
 # perception's landmark model sees the person in a 256-px square ROI that is 1.25x the
 # person's extent). So the balance between L2D and the priors and L3D does not depend on a
-# camera's resolution or on how far away the person stands.
+# camera's resolution or on how far away the person stands. The extent is that of a person
+# of L2D_PERSON_M at the keypoints' median depth, not the keypoints' own bounding box, so the
+# weight does not change with the pose (arms spread or down).
 L2D_CROP_PX = 256.0
 L2D_ROI_ENLARGE = 1.25
+L2D_PERSON_M = 1.7
+# a person smaller than this in a view counts as this big (a few pixels of extent would make
+# a crop pixel a tiny fraction of an image pixel and L2D outweigh everything)
+L2D_MIN_EXTENT_PX = 32.0
 
 
 def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
@@ -69,8 +75,8 @@ def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
     pull the fit. 2D confidences at or below ``min_conf`` count as missing.
 
     Each view's ``weight`` makes L2D the mean over the views of the squared residuals in
-    crop pixels (:data:`L2D_CROP_PX` across :data:`L2D_ROI_ENLARGE` x the person's extent
-    in that view, from the projected 3D keypoints): the paper's one-view L2D in its
+    crop pixels (:data:`L2D_CROP_PX` across :data:`L2D_ROI_ENLARGE` x the image height of a
+    :data:`L2D_PERSON_M` person at the 3D keypoints' median depth): the paper's one-view L2D in its
     regressor's pixels, whatever the cameras' resolution, the person's distance or the
     number of views (the 3D keypoints are the triangulation of these same views; summing
     L2D over them would let each added camera outweigh L3D and the priors once more)."""
@@ -102,12 +108,12 @@ def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
         side = max(cam.size_wh)
         gate = gate_frac * side if side > 64 else 50.0
         conf = np.where(have3d & ~(d <= gate), 0.0, conf)
-        if not (conf > 0).any():
-            continue
         seen = have3d & np.isfinite(z)
-        pts = h[seen, :2] / z[seen, None] if np.count_nonzero(seen) >= 2 else uv_u[conf > 0]
-        extent = float((pts.max(0) - pts.min(0)).max()) if len(pts) >= 2 else 0.0
-        unit = L2D_CROP_PX / (L2D_ROI_ENLARGE * max(extent, 1.0)) if extent > 0 else 1.0
+        if not (conf > 0).any() or np.count_nonzero(seen) < 2:
+            continue  # nothing to fit, or the person is not in front of this camera
+        f_px = float(np.sqrt(cam.K[0, 0] * cam.K[1, 1]))
+        extent = max(f_px * L2D_PERSON_M / float(np.median(z[seen])), L2D_MIN_EXTENT_PX)
+        unit = L2D_CROP_PX / (L2D_ROI_ENLARGE * extent)
         views.append(View(cam.K, R, t, uv_u, conf, unit * unit))
     for v in views:
         v.weight /= len(views)

@@ -145,18 +145,25 @@ def test_l2d_unit_does_not_depend_on_resolution_distance_or_view_count(toy):
     kp, cams = _scene_views(toy, 800.0, (1280, 720), 1, 6.0)
     (v1,) = views_for(kp, cams)
     base = StreamingFitter(toy, cfg).fit(kp, cams)
-    # the unit: 256 crop pixels across 1.25x the person's extent in the view
-    h = (kp.xyz_m @ v1.R.T + v1.t) @ v1.K.T
-    ext = np.ptp(h[:, :2] / h[:, 2:], axis=0).max()
-    assert v1.weight == pytest.approx((256.0 / (1.25 * ext)) ** 2)
+    # the unit: 256 crop pixels across 1.25x a 1.7 m person at the keypoints' median depth
+    z = np.median((kp.xyz_m @ v1.R.T + v1.t)[:, 2])
+    assert v1.weight == pytest.approx((256.0 / (1.25 * 800.0 * 1.7 / z)) ** 2)
+    # the pose does not change it (arms or legs spread: a wider box, the same unit)
+    kp_wide = Keypoints3D(timestamp_ns=0, xyz_m=kp.xyz_m * [1.5, 1.0, 1.0],
+                          conf=kp.conf, frame="world", cameras=kp.cameras, uv_px=kp.uv_px,
+                          uv_conf=kp.uv_conf)  # fmt: skip
+    assert views_for(kp_wide, cams)[0].weight == pytest.approx(v1.weight)
+    # a camera the person is behind sees nothing of them: no view (not a raw-pixel one)
+    behind = {"c0": CameraModel("c0", K=cams["c0"].K, dist=np.zeros(5), size_wh=(1280, 720),
+                                R=rotvec_to_rotmat(np.array([0.0, np.pi, 0.0])), t=[0, 0, 0])}  # fmt: skip
+    assert views_for(kp, behind) == []
     for f_px, size, n, noise, dist in ((1600.0, (2560, 1440), 1, 12.0, 3.5),  # 2x resolution
                                        (1600.0, (2560, 1440), 1, 6.0, 7.0),  # 2x distance
                                        (800.0, (1280, 720), 3, 6.0, 3.5)):  # 3 views
         kp2, cams2 = _scene_views(toy, f_px, size, n, noise, dist)
         vs = views_for(kp2, cams2)
-        h = (kp2.xyz_m @ vs[0].R.T + vs[0].t) @ vs[0].K.T
-        ext2 = np.ptp(h[:, :2] / h[:, 2:], axis=0).max()
-        assert len(vs) == n and sum(v.weight for v in vs) == pytest.approx((256.0 / (1.25 * ext2)) ** 2)
+        z2 = np.median((kp2.xyz_m @ vs[0].R.T + vs[0].t)[:, 2])
+        assert len(vs) == n and sum(v.weight for v in vs) == pytest.approx((256.0 / (1.25 * f_px * 1.7 / z2)) ** 2)
         p = StreamingFitter(toy, cfg).fit(kp2, cams2)
         if dist == 3.5:  # same 3D scene: the same fit
             np.testing.assert_allclose(p.pose_aa, base.pose_aa, atol=1e-6)
