@@ -16,12 +16,14 @@ say so with ``conf = 0`` (and any finite position).
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from mocapd.daemon.errors import MocapError
+from mocapd.fitting.streaming import MIN_KEYPOINTS
 
 log = logging.getLogger(__name__)
 
@@ -158,8 +160,19 @@ def main(args) -> int:
     err = np.linalg.norm(out["kp3d_fit"] - data["kp3d"], axis=-1)
     mean_err = float((err * c).sum() / max(c.sum(), 1e-12))
     np.savez(args.out, **out)
+    lost = int(np.count_nonzero(out["tracking"] == "lost"))
+    err_txt = f"mean keypoint error {1e3 * mean_err:.1f} mm" if lost < T else "no keypoint error (no frame fitted)"
     print(
         f"fitted {T} frames with body {body.name!r} in {dt:.2f} s ({1e3 * dt / max(T, 1):.2f} ms/frame); "
-        f"mean keypoint error {1e3 * mean_err:.1f} mm -> {args.out}"
+        f"{err_txt} -> {args.out}"
     )
+    if lost:
+        print(f"warning: {lost} of {T} frames had fewer than {MIN_KEYPOINTS} keypoints above "
+              f"min_conf {cfg.min_conf:g} and hold the previous pose (tracking = 'lost')", file=sys.stderr)
+    ok = out["tracking"] != "lost"
+    if ok.any():
+        s = float(np.median(out["scale"][ok]))
+        if not 0.3 <= s <= 3.0:
+            unit = " (kp3d looks like millimetres: divide by 1000)" if 300 <= s <= 3000 else ""
+            print(f"warning: the fitted body scale is {s:.3g}: kp3d must be metres{unit}", file=sys.stderr)
     return 0

@@ -92,6 +92,28 @@ def test_bad_shapes_and_missing_arrays(tmp_path, body_file, capsys):
     assert "no 'kp3d'" in capsys.readouterr().err
 
 
+def test_lost_frames_and_wrong_units_are_reported(tmp_path, body_file, capsys):
+    """Frames without enough keypoints, and keypoints in millimetres, are said, not hidden
+    behind a 0.0 mm mean error."""
+    body, th, trans, kp = _seq()
+    inp, out = tmp_path / "in.npz", tmp_path / "out.npz"
+    conf = np.ones((6, 26))
+    conf[3:] = 0.0  # frames 3-5: nothing seen
+    np.savez(inp, kp3d=kp, conf=conf)
+    assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file)]) == 0
+    err = capsys.readouterr().err
+    assert "3 of 6 frames had fewer than 6 keypoints" in err and "metres" not in err
+    np.savez(inp, kp3d=kp * 1000.0)  # millimetres
+    assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file)]) == 0
+    cap = capsys.readouterr()
+    assert "kp3d must be metres (kp3d looks like millimetres" in cap.err and "frames had" not in cap.err
+    assert np.load(out)["scale"][0] == pytest.approx(1000.0, rel=0.05)  # fitted all the same
+    np.savez(inp, kp3d=kp, conf=np.zeros((6, 26)))
+    assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file)]) == 0
+    cap = capsys.readouterr()
+    assert "no frame fitted" in cap.out and "6 of 6 frames" in cap.err
+
+
 def test_help(capsys):
     with pytest.raises(SystemExit) as e:
         main(["fit", "--help"])
