@@ -484,10 +484,18 @@ def load_body_model(name_or_path="open") -> BodyModel:
         path = Path(name_or_path).expanduser()
     if not path.exists():
         raise ModelError(f"body model file not found: {path}")
-    if path.suffix.lower() == ".pkl":
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except OSError as e:
+        raise ModelError(f"{path}: cannot read the body model file ({e})") from e
+    if path.suffix.lower() == ".pkl" or head[:1] == b"\x80":  # a pickle (protocol 2+), any name
         from mocapd.fitting.smpl_io import load_smpl_pkl
 
         return load_smpl_pkl(path)
+    if head != b"PK\x03\x04":
+        raise ModelError(f"{path}: not a body model: neither an .npz (zip) nor an SMPL .pkl "
+                         f"(starts with {head!r})")  # fmt: skip
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}

@@ -126,6 +126,20 @@ def test_load_smpl_pkl_without_chumpy(tmp_path, smpl_arrays):
     assert m.parents[0] == -1
 
 
+def test_pkl_under_another_name_and_non_model_files(tmp_path, smpl_arrays):
+    """What a file holds decides how it is read, not its name: an SMPL pickle saved without
+    .pkl goes through the same chumpy-free reader; a file that is neither a zip nor a pickle
+    is named as such (numpy's own message called any such file 'pickled data')."""
+    path = tmp_path / "SMPL_NEUTRAL.model"
+    _write_pkl(path, smpl_arrays)
+    m = load_body_model(path)
+    assert "chumpy" not in sys.modules and m.parents[0] == -1
+    text = tmp_path / "notes.npz"
+    text.write_text("not a model\n")
+    with pytest.raises(ModelError, match=r"notes\.npz: not a body model: neither an \.npz"):
+        load_body_model(text)
+
+
 def load_body_model_from_arrays(tmp_path, arrays):
     p = tmp_path / "ref.npz"
     np.savez(p, **arrays)
