@@ -471,7 +471,22 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
         raise ConfigError(f"{file}: {len(problems)} problem(s) in config", problems) from None
     _check_cross(cfg, file, text)
     cfg = cfg.model_copy(update={"source": file})
-    return cfg.model_copy(update={"cameras": _resolve_camera_paths(cfg)})
+    cfg = cfg.model_copy(update={"cameras": _resolve_camera_paths(cfg)})
+    return _resolve_body_path(cfg, file, text)
+
+
+def _resolve_body_path(cfg: Config, file: str, text: str | None) -> Config:
+    """``fitting.body``: a path is relative to the config file's folder, and must exist (a
+    missing body model is refused at start-up, naming the key, not when the fitter starts)."""
+    body = cfg.fitting.body
+    if body == "open":
+        return cfg
+    q = cfg.resolve_path(body) if Path(file).is_file() else Path(body).expanduser()
+    if not q.is_file():
+        line = _line_for(("fitting", "body"), key_lines(text) if text else {})
+        raise ConfigError(f"{file}: 1 problem(s) in config",
+                          [(file, line, "fitting.body", f'body model file not found: {q} ("open" = the shipped body)')])  # fmt: skip
+    return cfg.model_copy(update={"fitting": cfg.fitting.model_copy(update={"body": str(q)})})
 
 
 def _resolve_camera_paths(cfg: Config) -> list[CameraConfig]:

@@ -96,6 +96,20 @@ def test_relative_paths_resolve_against_file(tmp_path):
     assert cfg.resolve_path(cfg.rig.calibration) == tmp_path / "calib.toml"
 
 
+def test_body_model_path_resolves_and_must_exist(tmp_path, monkeypatch):
+    """fitting.body: relative to the config's folder (not the working directory), and a
+    missing file is refused at load, naming the key and its line."""
+    (tmp_path / "me.npz").write_bytes(b"PK\x03\x04")
+    monkeypatch.chdir("/")
+    cfg = load_config(write(tmp_path, '[fitting]\nbody = "me.npz"\n'))
+    assert cfg.fitting.body == str(tmp_path / "me.npz")
+    assert load_config(write(tmp_path, "[fitting]\niters = 3\n")).fitting.body == "open"
+    with pytest.raises(ConfigError) as e:
+        load_config(write(tmp_path, '# my rig\n[fitting]\nbody = "SMPL_NEUTRAL.npz"\n'))
+    ((_f, line, key, msg),) = e.value.problems
+    assert (line, key) == (3, "fitting.body") and str(tmp_path / "SMPL_NEUTRAL.npz") in msg
+
+
 def test_key_lines_dotted_and_nested():
     lines = key_lines('a = 1\n[t]\nx.y = 2\n[[arr]]\nk = 1\n[[arr]]\nk = 2\n[[arr.sub]]\nz = 0\n')
     assert lines[("a",)] == 1 and lines[("t", "x", "y")] == 3
