@@ -57,17 +57,20 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     from mocapd.fitting import load_body_model
 
     rec = read_recording(path)
+    # why a recording lacks what a job needs is often that it was cut short
+    cut = "" if rec.complete else (f" (the recording is truncated: {rec.report.error}; {rec.report.messages} "
+                                   f"messages read, {rec.lost_bytes} bytes lost)")
     poses = sorted(rec.poses.get(pose_topic, []), key=lambda p: p.timestamp_ns)
     poses = [p for p in poses if np.isfinite(p.pose_aa).all() and p.tracking != "lost"]
     if not poses:
-        raise RecordingError(f"{path}: no poses on {pose_topic} to refine")
+        raise RecordingError(f"{path}: no poses on {pose_topic} to refine{cut}")
     if stride > 1:
         poses = poses[::stride]
     if max_frames and len(poses) > max_frames:
         poses = poses[:max_frames]
     names = [c for c in (cameras or rec.cameras) if rec.frames.get(c)]
     if not names:
-        raise RecordingError(f"{path}: no camera frames")
+        raise RecordingError(f"{path}: no camera frames{cut}")
     frame_kind = poses[0].frame
     body = body or load_body_model(getattr(cfg, "body", None) or "open")
     F, C = len(poses), len(names)
@@ -78,7 +81,7 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
         frames = rec.frames[n]
         cm = rec.calibration.get(n) or frames[0].camera_model
         if cm is None:
-            raise RecordingError(f"{path}: camera {n} has no calibration")
+            raise RecordingError(f"{path}: camera {n} has no calibration{cut}")
         if frame_kind.startswith("camera:"):
             if frame_kind != f"camera:{n}":
                 continue  # poses in another camera's frame: that view cannot be used
@@ -121,7 +124,7 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
                 masks[f, c] = mask_from_joints(cam, p.joints_m, np.asarray(body.parents), radius_m=0.15)
             valid[f, c] = True
     if not valid.any():
-        raise RecordingError(f"{path}: no frame matches a pose within {match_tol_ms} ms")
+        raise RecordingError(f"{path}: no frame matches a pose within {match_tol_ms} ms{cut}")
     bg = np.stack([estimate_background(images[valid[:, c], c], masks[valid[:, c], c], dilate_px=max(4, H // 40))
                    for c in range(C)])
     betas = np.stack([p.betas for p in poses])
@@ -201,6 +204,17 @@ def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None,
     return files
 
 
+def _writable_folder(out: Path) -> None:
+    """Create the job's output folder and prove it takes a file; RecordingError naming it if not."""
+    probe = out / f".write-test.{os.getpid()}"
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise RecordingError(f"{out}: cannot write the job's output folder: {e.strerror or e}") from e
+
+
 def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | None = None,
             progress: Callable[[int, int, dict], None] | None = None, show_progress: bool = True,
             overrides: dict | None = None, body=None, stop_at: int | None = None) -> dict:
@@ -213,15 +227,15 @@ def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | N
 
     input_path = Path(input_path)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    _writable_folder(out)
     settings, max_side = settings_from_config(cfg, **(overrides or {}))
     if input_path.suffix == ".npz":
         scene = RefineScene.load(input_path)
     else:
-        if body is None:
+        if body is None:  # refine.body: bone lengths of the scene and joints of the write-back
             from mocapd.fitting import load_body_model
 
-            body = load_body_model("open")
+            body = load_body_model(getattr(cfg, "body", None) or "open")
         scene = scene_from_recording(input_path, cfg, max_side, body=body,
                                      max_frames=getattr(cfg, "max_frames", None))
     dev = pick_device(device or cfg.device)

@@ -329,6 +329,7 @@ class ANeRFTrainer:
         return {
             "kind": "mocapd.anerf.checkpoint/1",
             "settings": asdict(self.s),
+            "scene": self._scene_key(),
             "step": self.step,
             "coarse": self.coarse.state_dict(),
             "fine": self.fine.state_dict() if self.fine is not None else {},
@@ -352,14 +353,56 @@ class ANeRFTrainer:
             os.fsync(fh.fileno())
         os.replace(tmp, self.ckpt_path)
 
+    def _scene_key(self) -> dict:
+        """What a checkpoint must share with this job besides the settings: the scene's
+        shapes and its realtime poses (another recording in the same folder is not resumed)."""
+        import hashlib
+
+        sc = self.scene
+        h = hashlib.sha1()
+        for a in (sc.timestamps_ns, sc.pose_aa, sc.trans):
+            h.update(np.ascontiguousarray(a).tobytes())
+        return {"frames": sc.n_frames, "cameras": sc.n_cameras, "hw": list(sc.hw), "poses_sha1": h.hexdigest()[:16]}
+
+    def _set_aside(self, why: str) -> None:
+        """A checkpoint that cannot be resumed: kept as checkpoint.pt.corrupt, and the job starts afresh."""
+        kept = self.ckpt_path.with_name(self.ckpt_path.name + ".corrupt")
+        os.replace(self.ckpt_path, kept)
+        log.warning("checkpoint %s is corrupt or not this job's (%s); kept as %s, starting afresh",
+                    self.ckpt_path, why, kept)
+
     def load_checkpoint(self) -> bool:
-        """Resume from out_dir/checkpoint.pt if there is one; True if resumed."""
+        """Resume from out_dir/checkpoint.pt if there is one; True if resumed. A damaged
+        checkpoint, or one of another scene, is set aside (checkpoint.pt.corrupt) and
+        the job starts afresh; one made with other settings is left alone."""
         if not self.ckpt_path.exists():
             return False
-        st = torch.load(self.ckpt_path, map_location=self.dev, weights_only=True)
+        try:
+            st = torch.load(self.ckpt_path, map_location=self.dev, weights_only=True)
+        except Exception as e:  # noqa: BLE001 - truncated / not a checkpoint: any of torch's errors
+            self._set_aside(f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'unreadable'}")
+            return False
+        if not isinstance(st, dict) or st.get("kind") != "mocapd.anerf.checkpoint/1":
+            self._set_aside("not a mocapd A-NeRF checkpoint")
+            return False
         if st.get("settings") != asdict(self.s):
             log.warning("checkpoint %s was made with other settings; starting afresh", self.ckpt_path)
             return False
+        key = st.get("scene")
+        shapes_ok = (tuple(getattr(st.get("rot6d"), "shape", ())) == tuple(self.rot6d.shape)
+                     and tuple(getattr(st.get("trans"), "shape", ())) == tuple(self.trans.shape)
+                     and tuple(getattr(st.get("codes", {}).get("weight"), "shape", ())) == tuple(self.codes.weight.shape))
+        if (key is not None and key != self._scene_key()) or not shapes_ok:
+            self._set_aside(f"made for a scene of {key or 'other shapes'}, this job's is {self._scene_key()}")
+            return False
+        try:
+            self._restore(st)
+        except (KeyError, RuntimeError, ValueError, TypeError) as e:
+            raise RuntimeError(f"checkpoint {self.ckpt_path} does not restore: {e}") from e
+        log.info("resumed %s at step %d", self.ckpt_path, self.step)
+        return True
+
+    def _restore(self, st: dict) -> None:
         self.coarse.load_state_dict(st["coarse"])
         if self.fine is not None:
             self.fine.load_state_dict(st["fine"])
@@ -379,8 +422,6 @@ class ANeRFTrainer:
         self.ema_psnr = float(st["ema_psnr"])
         self.history = st["history"].tolist()
         self.elapsed_s = float(st["elapsed_s"])
-        log.info("resumed %s at step %d", self.ckpt_path, self.step)
-        return True
 
     # ------------------------------------------------------------ training
     def train(self, show_progress: bool = True, stop_at: int | None = None) -> dict:

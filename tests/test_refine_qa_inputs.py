@@ -1,0 +1,209 @@
+"""QA of `mocapd refine` as a user meets it: bad recordings, bad output folders,
+bad checkpoints, the configured body model, and the outputs opened by other tools."""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from mocapd.daemon.config import RefineConfig  # noqa: E402
+from mocapd.daemon.errors import RecordingError  # noqa: E402
+
+pytestmark = pytest.mark.torch
+
+TINY = {"iters": 6, "n_rays": 48, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 0,
+        "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _cfg(tmp_path, **kw) -> RefineConfig:
+    return RefineConfig(queue_dir=str(tmp_path / "q"), preset="cpu", device="cpu", nice=0, **kw)
+
+
+@pytest.fixture(scope="module")
+def scene_file(tmp_path_factory):
+    from mocapd.fitting.anerf.toy import make_toy_scene
+
+    scene, _, _ = make_toy_scene(n_frames=3, n_cameras=2, size_wh=(20, 20))
+    p = tmp_path_factory.mktemp("scene") / "toy.npz"
+    scene.save(p)
+    return p
+
+
+def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True) -> Path:
+    """A small MCAP recording as the realtime path writes it: calibration, frames of
+    two cameras, realtime poses (those of ``body``)."""
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder
+    from mocapd.fitting.anerf.toy import make_toy_scene
+    from mocapd.fitting.types import BodyPose
+
+    scene, _, _ = make_toy_scene(n_frames=n_frames, n_cameras=2, size_wh=(24, 24), rest=body.rest_joints())
+    with McapRecorder(path) as rec:
+        rec.write_calibration({c.name: c for c in scene.cameras}, timestamp_ns=0)
+        for f in range(n_frames):
+            ts = int(scene.timestamps_ns[f])
+            for c, cam in enumerate(scene.cameras):
+                rec.write_frame(Frame(cam.name, np.ascontiguousarray(scene.images[f, c][..., ::-1]), ts, seq=f,
+                                      camera_model=cam))
+            if poses:
+                aa, tr = scene.pose_aa[f].reshape(72), scene.trans[f]
+                rec.write_pose(BodyPose(ts, aa.reshape(24, 3), np.zeros(10), tr, 1.0,
+                                        body.joints(aa, None, tr[None])[0], body.keypoints(aa, None, tr[None])[0],
+                                        seq=f))
+    return path
+
+
+@pytest.fixture(scope="module")
+def toy_body():
+    from mocapd.fitting.toy_body import make_toy_body
+
+    return make_toy_body()
+
+
+@pytest.fixture(scope="module")
+def toy_body_file(tmp_path_factory, toy_body):
+    from mocapd.fitting.body_model import save_body_model
+
+    return save_body_model(toy_body, tmp_path_factory.mktemp("body") / "toy_body.npz")
+
+
+def test_truncated_recording_says_it_is_truncated(tmp_path, toy_body):
+    from mocapd.fitting.anerf.job import run_job
+
+    rec = make_recording(tmp_path / "take.mcap", toy_body)
+    cut = tmp_path / "cut.mcap"
+    b = rec.read_bytes()
+    cut.write_bytes(b[: len(b) // 2])
+    with pytest.raises(RecordingError) as e:
+        run_job(cut, tmp_path / "out", _cfg(tmp_path), overrides=TINY, body=toy_body, show_progress=False)
+    msg = str(e.value)
+    assert str(cut) in msg and "truncated" in msg.replace(str(cut), "")  # (the test's folder is named so)
+
+
+def test_unwritable_output_folder_is_named(tmp_path, scene_file):
+    from mocapd.fitting.anerf.job import run_job
+
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    out = blocker / "out"
+    with pytest.raises(RecordingError) as e:
+        run_job(scene_file, out, _cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert str(out) in str(e.value) and "output folder" in str(e.value).replace(str(out), "")
+
+
+def test_cli_unwritable_output_folder_is_an_error_not_a_traceback(tmp_path, scene_file):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "refine", str(scene_file), "--out",
+                        str(blocker / "out"), "--device", "cpu", "--iters", "2", "--no-progress"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and str(blocker / "out") in r.stderr and "output folder" in r.stderr
+
+
+@pytest.mark.parametrize("damage", ["truncate", "empty", "garbage"])
+def test_corrupt_checkpoint_is_reported_and_the_job_restarts_afresh(tmp_path, scene_file, damage, caplog):
+    from mocapd.fitting.anerf.job import run_job
+
+    cfg = _cfg(tmp_path)
+    ref = run_job(scene_file, tmp_path / "ref", cfg, overrides=TINY, show_progress=False)
+    out = tmp_path / "job"
+    assert run_job(scene_file, out, cfg, overrides=TINY, show_progress=False, stop_at=4)["finished"] is False
+    ck = out / "checkpoint.pt"
+    b = ck.read_bytes()
+    bad = {"truncate": b[: len(b) // 2], "empty": b"", "garbage": b"garbage\n"}[damage]
+    ck.write_bytes(bad)
+    with caplog.at_level(logging.WARNING):
+        res = run_job(scene_file, out, cfg, overrides=TINY, show_progress=False)
+    assert res["finished"] and res["report"]["iters"] == TINY["iters"]
+    assert any(str(ck) in r.getMessage() and "corrupt" in r.getMessage() for r in caplog.records)
+    assert (out / "checkpoint.pt.corrupt").read_bytes() == bad  # kept for a look, out of the way
+    a, c = np.load(ref["files"]["amass"]), np.load(res["files"]["amass"])  # a fresh run: the same result
+    assert np.array_equal(a["poses"], c["poses"]) and np.array_equal(a["trans"], c["trans"])
+
+
+def test_checkpoint_of_another_input_restarts_afresh(tmp_path, scene_file, caplog):
+    """The same output folder reused for another recording (other frame count)."""
+    from mocapd.fitting.anerf.job import run_job
+    from mocapd.fitting.anerf.toy import make_toy_scene
+
+    scene, _, _ = make_toy_scene(n_frames=2, n_cameras=2, size_wh=(20, 20), seed=3)
+    other = tmp_path / "other.npz"
+    scene.save(other)
+    cfg = _cfg(tmp_path)
+    out = tmp_path / "job"
+    run_job(other, out, cfg, overrides=TINY, show_progress=False)
+    with caplog.at_level(logging.WARNING):
+        res = run_job(scene_file, out, cfg, overrides=TINY, show_progress=False)
+    assert res["finished"] and res["frames"] == 3
+    assert any("checkpoint" in r.getMessage() and "afresh" in r.getMessage() for r in caplog.records)
+
+
+def test_the_configured_body_model_is_used(tmp_path, toy_body, toy_body_file):
+    """refine.body names the body model of the bone lengths and the write-back."""
+    from mocapd.drivers.recording import read_recording
+    from mocapd.fitting.anerf.job import REFINED_TOPIC, run_job
+
+    rec = make_recording(tmp_path / "take.mcap", toy_body)
+    res = run_job(rec, tmp_path / "out", _cfg(tmp_path, body=str(toy_body_file)), overrides=TINY,
+                  show_progress=False)
+    out = read_recording(res["files"]["mcap"])
+    for p in out.poses[REFINED_TOPIC]:
+        J = toy_body.joints(p.pose_aa.reshape(72), p.betas, p.trans_m[None], p.scale)[0]
+        np.testing.assert_allclose(p.joints_m, J, atol=1e-5)
+    with pytest.raises(Exception, match="no_such_body"):
+        run_job(rec, tmp_path / "out2", _cfg(tmp_path, body=str(tmp_path / "no_such_body.npz")), overrides=TINY,
+                show_progress=False)
+
+
+def parse_bvh(text: str) -> tuple[list[str], int, int, np.ndarray]:
+    """(joint names, channel count, frame count, motion) of a BVH file."""
+    head, motion = text.split("MOTION", 1)
+    names, channels = [], 0
+    for line in head.splitlines():
+        t = line.split()
+        if t and t[0] in ("ROOT", "JOINT"):
+            names.append(t[1])
+        elif t and t[0] == "CHANNELS":
+            channels += int(t[1])
+            assert len(t) == 2 + int(t[1])
+    lines = [x for x in motion.strip().splitlines() if x.strip()]
+    n = int(lines[0].split(":")[1])
+    assert lines[1].startswith("Frame Time:") and float(lines[1].split(":")[1]) > 0
+    data = np.array([[float(v) for v in x.split()] for x in lines[2:]])
+    return names, channels, n, data
+
+
+def test_outputs_open_in_replay_numpy_and_a_bvh_parser(tmp_path, toy_body, toy_body_file):
+    from mocapd.fitting.anerf.job import run_job
+
+    rec = make_recording(tmp_path / "take.mcap", toy_body, n_frames=3)
+    res = run_job(rec, tmp_path / "out", _cfg(tmp_path, body=str(toy_body_file)), overrides=TINY,
+                  show_progress=False)
+    names, channels, n, data = parse_bvh(Path(res["files"]["bvh"]).read_text())
+    assert n == 3 and data.shape == (3, channels) and np.isfinite(data).all() and len(names) == 24
+    z = np.load(res["files"]["amass"])
+    assert z["poses"].shape == (3, 72) and z["trans"].shape == (3, 3) and float(z["mocap_framerate"]) > 0
+    r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "replay", res["files"]["mcap"], "--out-poses",
+                        str(tmp_path / "replayed.npz"), "--no-outputs"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (tmp_path / "replayed.npz").exists()
+    assert json.loads((tmp_path / "out" / "result.json").read_text())["files"] == res["files"]
