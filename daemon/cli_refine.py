@@ -56,8 +56,8 @@ def main(args) -> int:
     if args.target == "status":
         lines = status_lines(cfg.queue_dir)
         q = RefineQueue(cfg.queue_dir)
-        if not lines:
-            lines = [f"refine: no worker has run on {cfg.queue_dir}"]
+        if not any(x.startswith("refine: worker") for x in lines):
+            lines.insert(0, f"refine: no worker has run on {cfg.queue_dir}")
         print("\n".join(lines))
         for j in q.jobs():
             print(f"  {j.state:<8} {j.id}  {j.input}")

@@ -7,7 +7,8 @@ is an atomic rename within the folder)::
     running/<id>.json    taken by the worker (left there if the worker dies:
                          the next worker resumes it from its checkpoint)
     done/<id>.json       finished; holds the result (files, report)
-    failed/<id>.json     failed; holds the error
+    failed/<id>.json     failed; holds the error (a damaged job file is set aside
+                         here as <name>.damaged, next to a <name> record of why)
     out/<id>/            the job's checkpoint, renders, report and outputs
     status.json          the worker's live status (read by ``mocapd status``)
     worker.lock          flock held by the one worker of this queue
@@ -40,6 +41,14 @@ log = logging.getLogger("mocapd.refine")
 
 STATES = ("pending", "running", "done", "failed")
 STATUS_FILE = "status.json"
+# a job the worker died on this many times (an OOM kill, a segfault) is failed, not resumed again
+MAX_ATTEMPTS = 3
+# a job file that does not parse is set aside only once it is this old (a writer may be finishing it)
+DAMAGED_GRACE_S = 10.0
+
+
+class JobFileError(MocapError):
+    """A job file of the queue is damaged (not JSON, or not a job)."""
 
 
 def _atomic_json(path: Path, data: dict) -> None:
@@ -83,17 +92,64 @@ class RefineQueue:
         return self._job(self.dir / "pending" / f"{jid}.json", "pending")
 
     def _job(self, path: Path, state: str) -> Job:
-        d = json.loads(path.read_text())
-        return Job(d["id"], d["input"], state, float(d.get("created", 0)), d.get("options", {}), path)
+        """The job of one file; JobFileError (naming the file and the fault) when it is damaged."""
+        try:
+            d = json.loads(path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise JobFileError(f"{path}: damaged job file, not JSON ({e})") from e
+        try:
+            if not isinstance(d, dict):
+                raise TypeError(f"a JSON {type(d).__name__}, not an object")
+            opts = d.get("options") or {}
+            if not isinstance(opts, dict):
+                raise TypeError("options is not an object")
+            return Job(str(d["id"]), str(d["input"]), state, float(d.get("created", 0)), opts, path)
+        except (KeyError, TypeError, ValueError) as e:
+            what = f"no {e}" if isinstance(e, KeyError) else str(e)
+            raise JobFileError(f"{path}: damaged job file, not a job ({what})") from e
 
     def jobs(self, state: str | None = None) -> list[Job]:
-        """Jobs in one state (or all), oldest first."""
+        """Jobs in one state (or all), oldest first; damaged files are skipped (see damaged())."""
         out = []
         for s in [state] if state else STATES:
             for p in (self.dir / s).glob("*.json"):
-                with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
+                with contextlib.suppress(FileNotFoundError, JobFileError):
                     out.append(self._job(p, s))
         return sorted(out, key=lambda j: (j.created, j.id))
+
+    def damaged(self, states: tuple[str, ...] = ("pending", "running")) -> list[tuple[Path, str]]:
+        """(file, what is wrong) for each job file in those states that is not a job."""
+        bad = []
+        for s in states:
+            for p in sorted((self.dir / s).glob("*.json")):
+                try:
+                    self._job(p, s)
+                except FileNotFoundError:
+                    continue
+                except JobFileError as e:
+                    bad.append((p, str(e)))
+        return bad
+
+    def set_aside_damaged(self, grace_s: float = DAMAGED_GRACE_S) -> list[Path]:
+        """Move each damaged pending/running job file (older than grace_s) to
+        failed/<name>.damaged, bytes unchanged, with a failed/<name> record of why.
+        Returns the set-aside files. Called by the worker, which holds the queue."""
+        moved = []
+        now = time.time()
+        for p, why in self.damaged():
+            try:
+                if now - p.stat().st_mtime < grace_s:
+                    continue
+                kept = self.dir / "failed" / (p.name + ".damaged")
+                os.replace(p, kept)
+            except FileNotFoundError:
+                continue
+            log.error("%s; set aside as %s", why, kept)
+            _atomic_json(self.dir / "failed" / p.name, {
+                "id": p.stem, "input": "", "created": now, "options": {}, "finished": now,
+                "error": f"{why}; the file is kept as {kept}"})
+            moved.append(kept)
+        return moved
 
     def claim(self) -> Job | None:
         """Move the oldest pending job to running/ (atomic: two workers never get one job)."""
@@ -101,16 +157,21 @@ class RefineQueue:
             dst = self.dir / "running" / j.path.name
             try:
                 os.rename(j.path, dst)
-            except FileNotFoundError:
+                return self._job(dst, "running")
+            except (FileNotFoundError, JobFileError):
                 continue
-            return self._job(dst, "running")
         return None
 
     def out_dir(self, job: Job) -> Path:
         return self.dir / "out" / job.id
 
     def _move(self, job: Job, state: str, extra: dict) -> Job:
-        d = json.loads(job.path.read_text())
+        try:
+            d = json.loads(job.path.read_text())
+            if not isinstance(d, dict):
+                raise ValueError
+        except (UnicodeDecodeError, ValueError):  # damaged while it ran: rebuilt from the job
+            d = {"id": job.id, "input": job.input, "created": job.created, "options": job.options}
         d.update(extra)
         dst = self.dir / state / job.path.name
         _atomic_json(job.path, d)
@@ -136,8 +197,11 @@ class RefineQueue:
         _atomic_json(self.dir / STATUS_FILE, st)
 
     def read_status(self) -> dict:
-        with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
-            return json.loads((self.dir / STATUS_FILE).read_text())
+        """The worker's last status ({} when there is none or the file is damaged)."""
+        with contextlib.suppress(FileNotFoundError, UnicodeDecodeError, json.JSONDecodeError):
+            st = json.loads((self.dir / STATUS_FILE).read_text())
+            if isinstance(st, dict):
+                return st
         return {}
 
     @contextlib.contextmanager
@@ -154,26 +218,62 @@ class RefineQueue:
             fh.close()
 
 
+def _num(x, fmt: str, none: str = "-") -> str:
+    try:
+        return format(float(x), fmt)
+    except (TypeError, ValueError):
+        return none
+
+
+def _worker_alive(st: dict) -> bool | None:
+    """Whether the worker of a status still runs: None when that cannot be told
+    (another host, no pid)."""
+    try:
+        pid = int(st.get("pid"))
+    except (TypeError, ValueError):
+        return None
+    if st.get("host") not in (None, socket.gethostname()):
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's live process
+        return True
+    return True
+
+
 def status_lines(queue_dir: str | Path) -> list[str]:
     """Human lines for ``mocapd status``: the worker's state and the queue counts."""
     d = Path(queue_dir)
-    if not (d / STATUS_FILE).exists():
+    if not d.is_dir():
         return []
-    st = RefineQueue(d).read_status()
-    c = st.get("counts", {})
-    age = time.time() - float(st.get("updated", 0))
-    lines = [f"refine: worker {st.get('state', '?')} (pid {st.get('pid', '?')}, {age:.0f} s ago), "
+    q = RefineQueue(d)
+    damaged = [f"refine: {why}" for _, why in q.damaged()]
+    if not (d / STATUS_FILE).exists():
+        return damaged
+    st = q.read_status()
+    c = st.get("counts") if isinstance(st.get("counts"), dict) else {}
+    try:
+        age = f"{time.time() - float(st.get('updated', 0)):.0f} s ago"
+    except (TypeError, ValueError):
+        age = "? s ago"
+    state = st.get("state", "?")
+    alive = _worker_alive(st) if state in ("idle", "running") else None
+    if alive is False:
+        state = f"not running (it was {state}; died or was killed)"
+    lines = [f"refine: worker {state} (pid {st.get('pid', '?')}, {age}), "
              f"pending {c.get('pending', 0)}, running {c.get('running', 0)}, done {c.get('done', 0)}, "
              f"failed {c.get('failed', 0)}"]
     if st.get("job") and st.get("state") == "running":
-        lines.append(f"refine: job {st['job']} step {st.get('step', 0)}/{st.get('total', '?')}, "
-                     f"loss {st.get('loss', float('nan')):.4f}, PSNR {st.get('psnr', float('nan')):.1f} dB, "
+        lines.append(f"refine: job {st['job']} step {st.get('step') or 0}/{st.get('total') or '?'}, "
+                     f"loss {_num(st.get('loss'), '.4f')}, PSNR {_num(st.get('psnr'), '.1f')} dB, "
                      f"poses {'on' if st.get('pose_active') else 'off'}")
-    if st.get("last_result"):
-        r = st["last_result"]
-        lines.append(f"refine: last {r.get('job')}: PSNR {r.get('psnr_box_db', float('nan')):.1f} dB, "
-                     f"pose change {r.get('mean_joint_mm', float('nan')):.1f} mm")
-    return lines
+    r = st.get("last_result")
+    if isinstance(r, dict):
+        lines.append(f"refine: last {r.get('job')}: PSNR {_num(r.get('psnr_box_db'), '.1f')} dB, "
+                     f"pose change {_num(r.get('mean_joint_mm'), '.1f')} mm")
+    return lines + damaged
 
 
 class RefineMetrics:
@@ -293,17 +393,36 @@ class RefineWorker:
                                     pose_active=bool(info.get("pose_active")))
         return cb
 
+    def _count_attempt(self, job: Job) -> int:
+        """Record one more start of a job in its file; returns the attempt number."""
+        d = json.loads(job.path.read_text())
+        d["attempts"] = int(d.get("attempts", 0)) + 1
+        _atomic_json(job.path, d)
+        return d["attempts"]
+
     def run_one(self, job: Job) -> Job:
         out = self.queue.out_dir(job)
-        self.queue.write_status(state="running", job=job.id, step=0, total=None, pid=os.getpid(),
-                                host=socket.gethostname())
+        try:
+            attempts = json.loads(job.path.read_text()).get("attempts", 0)
+        except (OSError, ValueError, AttributeError):
+            attempts = 0
+        if attempts >= MAX_ATTEMPTS:  # it took the worker down every time: do not start it again
+            log.error("refine job %s: the worker died during each of its %d attempts; failing it", job.id, attempts)
+            return self.queue.fail(job, f"the worker died during each of {attempts} attempts at this job "
+                                        f"(out of memory? see the worker's log); its folder {out} is kept")
+        self._count_attempt(job)
+        self.queue.write_status(state="running", job=job.id, step=0, total=None, loss=None, psnr=None,
+                                pose_active=False, pid=os.getpid(), host=socket.gethostname())
         log.info("refining %s (%s)", job.id, job.input)
         if self.backend is None:
             self.backend = make_backend(self.cfg)
         try:
             res = self.backend.run(job, out, self._progress(job))
         except Exception as e:  # a failed job must not take the worker down
-            log.exception("refine job %s failed", job.id)
+            if isinstance(e, MocapError):  # a named fault of the input: no traceback needed
+                log.error("refine job %s failed: %s", job.id, e)
+            else:
+                log.exception("refine job %s failed", job.id)
             done = self.queue.fail(job, f"{type(e).__name__}: {e}")
             self.queue.write_status(state="idle", job=None)
             return done
@@ -329,11 +448,13 @@ class RefineWorker:
                 self.metrics_url = server.url
                 log.info("refine metrics on %s", server.url)
             self.queue.write_status(state="idle", pid=os.getpid(), job=None, host=socket.gethostname())
+            self.queue.set_aside_damaged()
             for job in self.queue.jobs("running"):  # a previous worker died mid-job: resume it
                 log.info("resuming interrupted job %s", job.id)
                 self.run_one(job)
                 n += 1
             while not self.stop.is_set():
+                self.queue.set_aside_damaged()
                 job = self.queue.claim()
                 if job is None:
                     if once:

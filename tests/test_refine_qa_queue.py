@@ -1,0 +1,206 @@
+"""QA of the refine queue and worker as a user meets them: damaged job and status
+files, a job that keeps killing the worker, a dead worker in `mocapd refine status`,
+an output folder the worker cannot write, two workers on one queue."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch")
+
+from mocapd.daemon.config import RefineConfig  # noqa: E402
+from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines  # noqa: E402
+
+pytestmark = pytest.mark.torch
+
+TINY = {"iters": 4, "n_rays": 32, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 0,
+        "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def scene_file(tmp_path_factory):
+    from mocapd.fitting.anerf.toy import make_toy_scene
+
+    scene, _, _ = make_toy_scene(n_frames=2, n_cameras=1, size_wh=(16, 16))
+    p = tmp_path_factory.mktemp("scene") / "toy.npz"
+    scene.save(p)
+    return p
+
+
+def _cfg(tmp_path, **kw) -> RefineConfig:
+    return RefineConfig(queue_dir=str(tmp_path / "q"), preset="cpu", device="cpu", nice=0, **kw)
+
+
+def _old(p: Path, age_s: float = 3600) -> Path:
+    t = time.time() - age_s
+    os.utime(p, (t, t))
+    return p
+
+
+def test_damaged_job_files_are_reported_kept_and_do_not_stop_the_queue(tmp_path, scene_file):
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    good = q.submit(scene_file, {"overrides": TINY})
+    bad = {
+        "half.json": '{"id": "x", "inp',  # killed while writing (a non-atomic writer)
+        "list.json": "[]",
+        "empty.json": "",
+        "nokeys.json": "{}",
+        "badtime.json": json.dumps({"id": "y", "input": str(scene_file), "created": "yesterday"}),
+    }
+    for name, text in bad.items():
+        (q.dir / "pending" / name).write_text(text)
+        _old(q.dir / "pending" / name)
+    (q.dir / "running" / "dead.json").write_text("{")
+    _old(q.dir / "running" / "dead.json")
+    # status never crashes on them, and names them
+    jobs = q.jobs()
+    assert [j.id for j in jobs] == [good.id]
+    lines = status_lines(cfg.queue_dir) + [str(p) for p, _ in q.damaged()]
+    assert any("half.json" in x for x in lines)
+    r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "refine", "status", "-c",
+                        str(_toml(tmp_path, cfg))], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "half.json" in r.stdout and "damaged" in r.stdout
+    # the worker sets them aside (bytes kept), records why, and runs the good job
+    assert RefineWorker(cfg, q).run(once=True) == 1
+    assert q.result(good.id)["finished"]
+    assert not list((q.dir / "pending").glob("*.json")) and not list((q.dir / "running").glob("*.json"))
+    failed = {j.id: j for j in q.jobs("failed")}
+    for name, text in [*bad.items(), ("dead.json", "{")]:
+        kept = q.dir / "failed" / (name + ".damaged")
+        assert kept.read_text() == text
+        d = json.loads((q.dir / "failed" / name).read_text())
+        assert name in d["error"] and str(kept) in d["error"]
+        assert Path(name).stem in failed
+
+
+def test_a_job_file_being_written_is_left_alone(tmp_path):
+    """A half-written file younger than the grace time may still be completing."""
+    q = RefineQueue(tmp_path / "q")
+    p = q.dir / "pending" / "new.json"
+    p.write_text('{"id": "new", "in')
+    assert q.set_aside_damaged() == []
+    assert p.exists()
+
+
+def test_garbage_status_file_does_not_break_status(tmp_path):
+    q = RefineQueue(tmp_path / "q")
+    for text in ("[]", "{", '{"state": "running", "counts": [], "updated": "x", "job": "j", "loss": null}'):
+        (q.dir / "status.json").write_text(text)
+        assert isinstance(q.read_status(), dict)
+        status_lines(q.dir)  # no exception
+        q.write_status(state="idle")
+        assert q.read_status()["state"] == "idle"
+
+
+def test_status_shows_progress_and_none_values(tmp_path):
+    q = RefineQueue(tmp_path / "q")
+    q.write_status(state="running", pid=os.getpid(), job="j1", step=0, total=None, loss=None, psnr=None)
+    lines = status_lines(q.dir)
+    assert "job j1 step 0/?" in lines[1]
+
+
+def test_status_says_when_the_worker_is_dead(tmp_path):
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()  # a pid that no longer runs
+    q = RefineQueue(tmp_path / "q")
+    q.write_status(state="running", pid=p.pid, job="j1", step=3, total=10, loss=0.1, psnr=20.0)
+    line = status_lines(q.dir)[0]
+    assert "not running" in line and str(p.pid) in line
+    q.write_status(state="running", pid=os.getpid())
+    assert "not running" not in status_lines(q.dir)[0]
+
+
+class _Dies:
+    """A backend whose job takes the worker down (as an OOM kill or a segfault would)."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def run(self, job, out_dir, progress):
+        self.calls += 1
+        raise SystemExit("killed")
+
+
+def test_a_job_that_keeps_killing_the_worker_is_failed_not_resumed_forever(tmp_path, scene_file):
+    from mocapd.daemon import refine_queue as rq
+
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file, {"overrides": TINY})
+    nxt = q.submit(scene_file, {"overrides": TINY})
+    b = _Dies()
+    for _ in range(rq.MAX_ATTEMPTS):  # each worker start resumes it and dies again
+        with pytest.raises(SystemExit):
+            RefineWorker(cfg, q, backend=b).run(once=True)
+    assert b.calls == rq.MAX_ATTEMPTS
+    assert json.loads((q.dir / "running" / f"{job.id}.json").read_text())["attempts"] == rq.MAX_ATTEMPTS
+    # the next start gives up on it and goes on with the queue
+    RefineWorker(cfg, q).run(once=True)
+    assert b.calls == rq.MAX_ATTEMPTS
+    err = json.loads((q.dir / "failed" / f"{job.id}.json").read_text())["error"]
+    assert f"{rq.MAX_ATTEMPTS} attempts" in err
+    assert q.result(nxt.id)["finished"]
+
+
+def test_output_folder_the_worker_cannot_write_fails_that_job_only(tmp_path, scene_file):
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    a = q.submit(scene_file, {"overrides": TINY})
+    b = q.submit(scene_file, {"overrides": TINY})
+    q.out_dir(a).write_text("in the way")  # its output folder cannot be created
+    assert RefineWorker(cfg, q).run(once=True) == 2
+    err = json.loads((q.dir / "failed" / f"{a.id}.json").read_text())["error"]
+    assert str(q.out_dir(a)) in err and "output folder" in err.replace(str(q.out_dir(a)), "")
+    assert q.result(b.id)["finished"]
+    assert "failed 1" in status_lines(cfg.queue_dir)[0]
+
+
+def _toml(tmp_path, cfg) -> Path:
+    p = tmp_path / "refine.toml"
+    body = "\n".join(f"{k} = {json.dumps(v)}" for k, v in {**TINY, "queue_dir": cfg.queue_dir, "device": "cpu",
+                                                            "nice": 0}.items() if k in RefineConfig.model_fields)
+    p.write_text("[refine]\n" + body + "\n")
+    return p
+
+
+def test_two_workers_on_one_queue_never_share_a_job(tmp_path, scene_file):
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file, {"overrides": TINY})
+    cmd = [sys.executable, "-m", "mocapd.daemon.cli", "refine", "worker", "-c", str(_toml(tmp_path, cfg))]
+    a = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.time()
+        while q.read_status().get("pid") != a.pid and time.time() - t0 < 60:
+            time.sleep(0.05)
+        assert q.read_status().get("pid") == a.pid  # worker a holds the queue
+        b = subprocess.run(cmd + ["--once"], capture_output=True, text=True, timeout=60)
+        assert b.returncode == 2
+        assert "another refine worker" in b.stderr and "worker.lock" in b.stderr and "Traceback" not in b.stderr
+        while q.result(job.id) is None and time.time() - t0 < 60:
+            time.sleep(0.05)
+    finally:
+        a.terminate()
+        a.wait(timeout=60)
+    assert a.returncode == 0
+    assert q.result(job.id)["finished"] and len(list((q.dir / "done").glob("*.json"))) == 1
+    assert q.read_status()["state"] == "stopped"
