@@ -18,7 +18,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from mocapd.daemon.errors import ConfigError
+from mocapd.daemon.errors import ConfigError, ModelError
 
 
 class Section(BaseModel):
@@ -472,7 +472,29 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     _check_cross(cfg, file, text)
     cfg = cfg.model_copy(update={"source": file})
     cfg = cfg.model_copy(update={"cameras": _resolve_camera_paths(cfg)})
-    return _resolve_body_path(cfg, file, text)
+    cfg = _resolve_body_path(cfg, file, text)
+    return _resolve_model_path(cfg, file, text)
+
+
+def _path_problem(file: str, text: str | None, loc: tuple, msg: str) -> ConfigError:
+    line = _line_for(loc, key_lines(text) if text else {})
+    return ConfigError(f"{file}: 1 problem(s) in config", [(file, line, ".".join(loc), msg)])
+
+
+def _resolve_model_path(cfg: Config, file: str, text: str | None) -> Config:
+    """``model.path``: a shipped model's name, or a path (relative to the config file's
+    folder) to an .onnx with its .toml spec beside it, or to the spec; refused at load when
+    no spec is found, naming the key."""
+    from mocapd.fitting.onnx_runtime import resolve_model_path
+
+    p = cfg.model.path
+    is_path = Path(p).suffix in (".onnx", ".toml") or "/" in p or "\\" in p
+    q = (cfg.resolve_path(p) if Path(file).is_file() else Path(p).expanduser()) if is_path else Path(p)
+    try:
+        resolve_model_path(q)
+    except ModelError as e:
+        raise _path_problem(file, text, ("model", "path"), str(e)) from None
+    return cfg.model_copy(update={"model": cfg.model.model_copy(update={"path": str(q)})}) if is_path else cfg
 
 
 def _resolve_body_path(cfg: Config, file: str, text: str | None) -> Config:
@@ -483,9 +505,8 @@ def _resolve_body_path(cfg: Config, file: str, text: str | None) -> Config:
         return cfg
     q = cfg.resolve_path(body) if Path(file).is_file() else Path(body).expanduser()
     if not q.is_file():
-        line = _line_for(("fitting", "body"), key_lines(text) if text else {})
-        raise ConfigError(f"{file}: 1 problem(s) in config",
-                          [(file, line, "fitting.body", f'body model file not found: {q} ("open" = the shipped body)')])  # fmt: skip
+        raise _path_problem(file, text, ("fitting", "body"),
+                            f'body model file not found: {q} ("open" = the shipped body)')  # fmt: skip
     return cfg.model_copy(update={"fitting": cfg.fitting.model_copy(update={"body": str(q)})})
 
 

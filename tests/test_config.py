@@ -110,6 +110,20 @@ def test_body_model_path_resolves_and_must_exist(tmp_path, monkeypatch):
     assert (line, key) == (3, "fitting.body") and str(tmp_path / "SMPL_NEUTRAL.npz") in msg
 
 
+def test_model_path_resolves_and_must_have_a_spec(tmp_path, monkeypatch):
+    """model.path: a shipped name stays a name; a path is relative to the config's folder;
+    no spec found is refused at load, naming model.path and its line."""
+    (tmp_path / "mine.toml").write_text('file = "mine.onnx"\n')
+    monkeypatch.chdir("/")
+    assert load_config(write(tmp_path, '[model]\npath = "blazepose_full"\n')).model.path == "blazepose_full"
+    assert load_config(write(tmp_path, '[model]\npath = "mine.onnx"\n')).model.path == str(tmp_path / "mine.onnx")
+    for bad in ("other.onnx", "no_such_shipped_model"):
+        with pytest.raises(ConfigError) as e:
+            load_config(write(tmp_path, f'[model]\npath = "{bad}"\n'))
+        ((_f, line, key, msg),) = e.value.problems
+        assert (line, key) == (2, "model.path") and "no spec found" in msg
+
+
 def test_key_lines_dotted_and_nested():
     lines = key_lines('a = 1\n[t]\nx.y = 2\n[[arr]]\nk = 1\n[[arr]]\nk = 2\n[[arr.sub]]\nz = 0\n')
     assert lines[("a",)] == 1 and lines[("t", "x", "y")] == 3
