@@ -8,8 +8,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
+import signal
 import sys
+import threading
 from pathlib import Path
 
 ACTIONS = ("worker", "submit", "status")
@@ -49,6 +53,27 @@ def _cfg(args):
     return r.model_copy(update={"queue_dir": str(qd)})
 
 
+@contextlib.contextmanager
+def _stop_on_signals(stop: threading.Event):
+    """SIGTERM and a first Ctrl-C ask the running job to stop at its next step (it
+    checkpoints and is resumed later); a second Ctrl-C interrupts at once."""
+    def on_term(*_):
+        stop.set()
+
+    def on_int(*_):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        logging.getLogger("mocapd.refine").warning("stopping after this step (Ctrl-C again to abort)")
+        stop.set()
+
+    old = {s: signal.signal(s, h) for s, h in ((signal.SIGTERM, on_term), (signal.SIGINT, on_int))}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def main(args) -> int:
     from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines
 
@@ -60,7 +85,7 @@ def main(args) -> int:
             lines.insert(0, f"refine: no worker has run on {cfg.queue_dir}")
         print("\n".join(lines))
         for j in q.jobs():
-            print(f"  {j.state:<8} {j.id}  {j.input}")
+            print(f"  {j.state:<8} {j.id}  {j.input}" + (f"\n           {j.error}" if j.error else ""))
         return 0
     if args.target == "submit":
         if not args.recording:
@@ -71,16 +96,8 @@ def main(args) -> int:
         return 0
     if args.target == "worker":
         w = RefineWorker(cfg)
-        import signal
-
-        def stop(*_):
-            w.stop.set()
-
-        old = signal.signal(signal.SIGTERM, stop)
-        try:
+        with _stop_on_signals(w.stop):
             n = w.run(once=args.once)
-        finally:
-            signal.signal(signal.SIGTERM, old)
         print(f"refine worker: {n} job(s)")
         return 0
     # foreground job
@@ -92,6 +109,12 @@ def main(args) -> int:
 
         raise RecordingError(f"{src}: no such recording")
     out = Path(args.out) if args.out else src.with_name(src.name.split(".")[0] + ".refine")
-    res = run_job(src, out, cfg, show_progress=not args.no_progress)
+    stop = threading.Event()
+    with _stop_on_signals(stop):
+        res = run_job(src, out, cfg, show_progress=not args.no_progress, should_stop=stop.is_set)
+    if not res.get("finished"):
+        print(f"mocapd refine: stopped at step {res.get('step')}, checkpointed in {out}; "
+              "the same command resumes it", file=sys.stderr)
+        return 130
     print(json.dumps(res, indent=2))
     return 0

@@ -42,7 +42,7 @@ log = logging.getLogger("mocapd.refine")
 STATES = ("pending", "running", "done", "failed")
 STATUS_FILE = "status.json"
 # a job the worker died on this many times (an OOM kill, a segfault) is failed, not resumed again
-MAX_ATTEMPTS = 3
+MAX_ATTEMPTS = 5
 # a job file that does not parse is set aside only once it is this old (a writer may be finishing it)
 DAMAGED_GRACE_S = 10.0
 
@@ -57,6 +57,27 @@ def _atomic_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
+_MAGIC = {b"\x89MCAP0\r\n": ".mcap", b"PK\x03\x04": ".npz"}
+
+
+def _check_input(p: Path) -> None:
+    """A job's input must be an MCAP recording or a saved scene (npz): checked at
+    submission from the first bytes, so a wrong file is named now, not when it runs."""
+    if not p.is_file():
+        raise MocapError(f"refine: {p} is not a file (a recording .mcap or a saved scene .npz)")
+    try:
+        with open(p, "rb") as fh:
+            head = fh.read(8)
+    except OSError as e:
+        raise MocapError(f"refine: cannot read {p}: {e.strerror or e}") from e
+    kind = next((k for m, k in _MAGIC.items() if head.startswith(m)), None)
+    if kind is None:
+        raise MocapError(f"refine: {p} is neither an MCAP recording nor a saved scene (npz)")
+    if (kind == ".npz") != (p.suffix == ".npz"):  # run_job tells a scene from a recording by the name
+        raise MocapError(f"refine: {p} holds {'a zip/npz' if kind == '.npz' else 'an MCAP recording'} "
+                         f"but is named {p.suffix or 'without a suffix'}: name it *{kind}")
+
+
 @dataclass
 class Job:
     id: str
@@ -65,6 +86,7 @@ class Job:
     created: float
     options: dict
     path: Path
+    error: str | None = None
 
     @property
     def stem(self) -> str:
@@ -85,6 +107,7 @@ class RefineQueue:
         p = Path(recording).expanduser().resolve()
         if not p.exists():
             raise MocapError(f"refine: {p} does not exist")
+        _check_input(p)
         jid = f"{time.strftime('%Y%m%d-%H%M%S')}-{p.name.split('.')[0]}-{uuid.uuid4().hex[:6]}"
         data = {"id": jid, "input": str(p), "created": time.time(), "options": options or {}}
         _atomic_json(self.dir / "pending" / f"{jid}.json", data)
@@ -103,7 +126,9 @@ class RefineQueue:
             opts = d.get("options") or {}
             if not isinstance(opts, dict):
                 raise TypeError("options is not an object")
-            return Job(str(d["id"]), str(d["input"]), state, float(d.get("created", 0)), opts, path)
+            err = d.get("error")
+            return Job(str(d["id"]), str(d["input"]), state, float(d.get("created", 0)), opts, path,
+                       None if err is None else str(err))
         except (KeyError, TypeError, ValueError) as e:
             what = f"no {e}" if isinstance(e, KeyError) else str(e)
             raise JobFileError(f"{path}: damaged job file, not a job ({what})") from e
@@ -316,11 +341,11 @@ class LocalBackend:
     def __init__(self, cfg):
         self.cfg = cfg
 
-    def run(self, job: Job, out_dir: Path, progress) -> dict:
+    def run(self, job: Job, out_dir: Path, progress, should_stop=None) -> dict:
         from mocapd.fitting.anerf.job import run_job
 
         return run_job(job.input, out_dir, self.cfg, progress=progress, show_progress=False,
-                       overrides=job.options.get("overrides"))
+                       overrides=job.options.get("overrides"), should_stop=should_stop)
 
 
 def _ray_run_job(input_path: str, out_dir: str, cfg_json: str, overrides: dict | None) -> dict:
@@ -393,12 +418,22 @@ class RefineWorker:
                                     pose_active=bool(info.get("pose_active")))
         return cb
 
-    def _count_attempt(self, job: Job) -> int:
-        """Record one more start of a job in its file; returns the attempt number."""
+    def _count_attempt(self, job: Job, by: int = 1) -> int:
+        """Count one more start of a job in its file (by=-1: take back one that ended
+        cleanly); returns the count. A start that never ends cleanly is a worker death."""
         d = json.loads(job.path.read_text())
-        d["attempts"] = int(d.get("attempts", 0)) + 1
+        d["attempts"] = max(0, int(d.get("attempts", 0)) + by)
         _atomic_json(job.path, d)
         return d["attempts"]
+
+    def _run_backend(self, job: Job, out: Path) -> dict:
+        import inspect
+
+        kw = {}
+        with contextlib.suppress(TypeError, ValueError):
+            if "should_stop" in inspect.signature(self.backend.run).parameters:
+                kw["should_stop"] = self.stop.is_set
+        return self.backend.run(job, out, self._progress(job), **kw)
 
     def run_one(self, job: Job) -> Job:
         out = self.queue.out_dir(job)
@@ -408,7 +443,7 @@ class RefineWorker:
             attempts = 0
         if attempts >= MAX_ATTEMPTS:  # it took the worker down every time: do not start it again
             log.error("refine job %s: the worker died during each of its %d attempts; failing it", job.id, attempts)
-            return self.queue.fail(job, f"the worker died during each of {attempts} attempts at this job "
+            return self.queue.fail(job, f"the worker was killed or died during each of {attempts} attempts at this job "
                                         f"(out of memory? see the worker's log); its folder {out} is kept")
         self._count_attempt(job)
         self.queue.write_status(state="running", job=job.id, step=0, total=None, loss=None, psnr=None,
@@ -417,7 +452,10 @@ class RefineWorker:
         if self.backend is None:
             self.backend = make_backend(self.cfg)
         try:
-            res = self.backend.run(job, out, self._progress(job))
+            res = self._run_backend(job, out)
+        except KeyboardInterrupt:  # Ctrl-C: not the job's fault; it resumes from its checkpoint
+            self._count_attempt(job, -1)
+            raise
         except Exception as e:  # a failed job must not take the worker down
             if isinstance(e, MocapError):  # a named fault of the input: no traceback needed
                 log.error("refine job %s failed: %s", job.id, e)
@@ -426,6 +464,11 @@ class RefineWorker:
             done = self.queue.fail(job, f"{type(e).__name__}: {e}")
             self.queue.write_status(state="idle", job=None)
             return done
+        if not res.get("finished", True):  # asked to stop: stays in running/, resumed by the next worker
+            self._count_attempt(job, -1)
+            self.queue.write_status(state="stopping", job=None)
+            log.info("refine job %s stopped at step %s; it resumes on the next start", job.id, res.get("step"))
+            return job
         done = self.queue.finish(job, res)
         rep = res.get("report", {})
         self.queue.write_status(state="idle", job=None, last_result={
@@ -450,6 +493,8 @@ class RefineWorker:
             self.queue.write_status(state="idle", pid=os.getpid(), job=None, host=socket.gethostname())
             self.queue.set_aside_damaged()
             for job in self.queue.jobs("running"):  # a previous worker died mid-job: resume it
+                if self.stop.is_set():
+                    break
                 log.info("resuming interrupted job %s", job.id)
                 self.run_one(job)
                 n += 1

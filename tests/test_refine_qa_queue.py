@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("torch")
@@ -204,3 +205,63 @@ def test_two_workers_on_one_queue_never_share_a_job(tmp_path, scene_file):
     assert a.returncode == 0
     assert q.result(job.id)["finished"] and len(list((q.dir / "done").glob("*.json"))) == 1
     assert q.read_status()["state"] == "stopped"
+
+
+def test_submit_names_an_input_that_cannot_be_a_job(tmp_path, scene_file):
+    from mocapd.daemon.errors import MocapError
+
+    q = RefineQueue(tmp_path / "q")
+    text = tmp_path / "notes.mcap"
+    text.write_text("hello\n")
+    misnamed = tmp_path / "scene.mcap"
+    misnamed.write_bytes(scene_file.read_bytes())
+    for bad, what in [(tmp_path, "not a file"), (text, "neither an MCAP recording nor a saved scene"),
+                      (misnamed, "name it *.npz")]:
+        with pytest.raises(MocapError) as e:
+            q.submit(bad)
+        assert str(bad) in str(e.value) and what in str(e.value)
+    assert q.jobs() == []
+
+
+def test_status_lists_why_a_job_failed(tmp_path, scene_file):
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file, {"overrides": TINY})
+    q.fail(q.claim(), "RecordingError: take.mcap: no poses on /pose to refine")
+    r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "refine", "status", "-c",
+                        str(_toml(tmp_path, cfg))], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert job.id in r.stdout and "no poses on /pose to refine" in r.stdout
+
+
+def test_sigterm_stops_the_worker_at_the_next_step_and_the_job_resumes_identically(tmp_path, scene_file):
+    """systemctl stop: the worker must not run the job to its end first; the job stays
+    queued (not counted as a worker death) and finishes as if never stopped."""
+    import signal
+
+    from mocapd.fitting.anerf.job import run_job
+
+    over = dict(TINY, iters=100, ckpt_every=1000)
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file, {"overrides": over})
+    p = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "refine", "worker", "-c",
+                          str(_toml(tmp_path, cfg))], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while (q.read_status().get("step") or 0) < 10 and time.time() - t0 < 60 and p.poll() is None:
+        time.sleep(0.02)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    assert q.result(job.id) is None, "the worker ran the whole job before stopping"
+    running = json.loads((q.dir / "running" / f"{job.id}.json").read_text())
+    assert running["attempts"] == 0
+    import torch
+
+    step = int(torch.load(q.out_dir(job) / "checkpoint.pt", weights_only=True)["step"])
+    assert 10 <= step < over["iters"]
+    ref = run_job(scene_file, tmp_path / "ref", cfg, overrides=over, show_progress=False)
+    RefineWorker(cfg, q).run(once=True)
+    res = q.result(job.id)
+    a, b = np.load(ref["files"]["amass"]), np.load(res["files"]["amass"])
+    assert np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])

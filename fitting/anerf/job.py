@@ -217,10 +217,12 @@ def _writable_folder(out: Path) -> None:
 
 def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | None = None,
             progress: Callable[[int, int, dict], None] | None = None, show_progress: bool = True,
-            overrides: dict | None = None, body=None, stop_at: int | None = None) -> dict:
+            overrides: dict | None = None, body=None, stop_at: int | None = None,
+            should_stop: Callable[[], bool] | None = None) -> dict:
     """Run one job to completion (resuming a checkpoint in out_dir). input_path:
     an .mcap recording or a saved scene (.npz). Returns the result dict that is
-    also written as ``result.json``; with stop_at, stops early (tests)."""
+    also written as ``result.json``; with stop_at, or once should_stop() says
+    so, stops early at a checkpoint and returns {"finished": False, "step": n}."""
     import torch
 
     from mocapd.fitting.anerf.trainer import ANeRFTrainer, pick_device, settings_from_config
@@ -244,7 +246,7 @@ def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | N
         # thread is faster than two fighting the realtime path for them)
         torch.set_num_threads(max(1, (os.cpu_count() or 2) // 2))
     trainer = ANeRFTrainer(scene, settings, out, device=dev, progress=progress)
-    rep = trainer.train(show_progress=show_progress, stop_at=stop_at)
+    rep = trainer.train(show_progress=show_progress, stop_at=stop_at, should_stop=should_stop)
     if not rep.get("iters"):
         return {"finished": False, "step": rep.get("step")}
     stem = input_path.name.split(".")[0]

@@ -424,9 +424,12 @@ class ANeRFTrainer:
         self.elapsed_s = float(st["elapsed_s"])
 
     # ------------------------------------------------------------ training
-    def train(self, show_progress: bool = True, stop_at: int | None = None) -> dict:
+    def train(self, show_progress: bool = True, stop_at: int | None = None,
+              should_stop: Callable[[], bool] | None = None) -> dict:
         """Run (or resume) to settings.iters; returns the final report.
-        stop_at: stop early after that step (tests), checkpointing there."""
+        stop_at: stop early after that step (tests), checkpointing there.
+        should_stop: asked after every step; when it says True the run checkpoints
+        and returns unfinished (a worker asked to stop), to be resumed later."""
         from tqdm import tqdm
 
         self.load_checkpoint()
@@ -447,10 +450,14 @@ class ANeRFTrainer:
                                                                  "pose_active": self.pose_active()})
                 if self.s.render_every and self.step % self.s.render_every == 0:
                     self.save_render(self.out / "renders" / f"step_{self.step:06d}.png")
-                if self.step % self.s.ckpt_every == 0 or self.step == end:
+                stopping = self.step < end and should_stop is not None and should_stop()
+                if self.step % self.s.ckpt_every == 0 or self.step == end or stopping:
                     self.elapsed_s += time.perf_counter() - t0
                     t0 = time.perf_counter()
                     self.save_checkpoint()
+                if stopping:
+                    log.info("stopping at step %d (checkpointed; the job resumes from there)", self.step)
+                    break
         finally:
             bar.close()
         if self.step < self.s.iters:
