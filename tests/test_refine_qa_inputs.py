@@ -47,7 +47,7 @@ def scene_file(tmp_path_factory):
     return p
 
 
-def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True) -> Path:
+def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1_offset_ns: int = 0) -> Path:
     """A small MCAP recording as the realtime path writes it: calibration, frames of
     two cameras, realtime poses (those of ``body``)."""
     from mocapd.drivers.frame import Frame
@@ -61,8 +61,8 @@ def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True) -> P
         for f in range(n_frames):
             ts = int(scene.timestamps_ns[f])
             for c, cam in enumerate(scene.cameras):
-                rec.write_frame(Frame(cam.name, np.ascontiguousarray(scene.images[f, c][..., ::-1]), ts, seq=f,
-                                      camera_model=cam))
+                rec.write_frame(Frame(cam.name, np.ascontiguousarray(scene.images[f, c][..., ::-1]),
+                                      ts + (cam1_offset_ns if c == 1 else 0), seq=f, camera_model=cam))
             if poses:
                 aa, tr = scene.pose_aa[f].reshape(72), scene.trans[f]
                 rec.write_pose(BodyPose(ts, aa.reshape(24, 3), np.zeros(10), tr, 1.0,
@@ -96,6 +96,18 @@ def test_truncated_recording_says_it_is_truncated(tmp_path, toy_body):
         run_job(cut, tmp_path / "out", _cfg(tmp_path), overrides=TINY, body=toy_body, show_progress=False)
     msg = str(e.value)
     assert str(cut) in msg and "truncated" in msg.replace(str(cut), "")  # (the test's folder is named so)
+
+
+def test_a_camera_with_no_frame_near_any_pose_is_left_out_by_name(tmp_path, toy_body, caplog):
+    """A view whose clock is a second off: refined on the other view, not a ValueError."""
+    from mocapd.fitting.anerf.job import scene_from_recording
+
+    rec = make_recording(tmp_path / "take.mcap", toy_body, cam1_offset_ns=1_000_000_000)
+    with caplog.at_level(logging.WARNING):
+        sc = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body)
+    assert [c.name for c in sc.cameras] == ["cam0"] and sc.images.shape[1] == 1 and sc.valid.all()
+    assert sc.background.shape[0] == 1
+    assert any("cam1" in r.getMessage() and "left out" in r.getMessage() for r in caplog.records)
 
 
 def test_unwritable_output_folder_is_named(tmp_path, scene_file):

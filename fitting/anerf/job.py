@@ -125,6 +125,16 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
             valid[f, c] = True
     if not valid.any():
         raise RecordingError(f"{path}: no frame matches a pose within {match_tol_ms} ms{cut}")
+    keep = valid.any(0)
+    if not keep.all():  # a view whose clock is off (or that stopped early) cannot help: leave it out
+        for c in np.flatnonzero(~keep):
+            fts = np.array([fr.timestamp_ns for fr in per_cam[c]], np.int64)
+            near = min(abs(int(fts[np.argmin(np.abs(fts - p.timestamp_ns))]) - int(p.timestamp_ns)) for p in poses)
+            log.warning("%s: camera %s has no frame within %g ms of any pose (nearest %.0f ms): left out",
+                        path, cams[c].name, match_tol_ms, near / 1e6)
+        cams = [c for c, k in zip(cams, keep, strict=True) if k]
+        images, masks, valid = images[:, keep], masks[:, keep], valid[:, keep]
+        C = len(cams)
     bg = np.stack([estimate_background(images[valid[:, c], c], masks[valid[:, c], c], dilate_px=max(4, H // 40))
                    for c in range(C)])
     betas = np.stack([p.betas for p in poses])
