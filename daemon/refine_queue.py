@@ -378,17 +378,25 @@ class RayBackend:
             ray.init(include_dashboard=False, log_to_driver=False, **kw)
         self._task = ray.remote(_ray_run_job)
 
-    def run(self, job: Job, out_dir: Path, progress) -> dict:
+    def run(self, job: Job, out_dir: Path, progress, should_stop=None) -> dict:
+        """Runs the job on the cluster. should_stop() True: the task is cancelled (the
+        job resumes from its last checkpoint next time) and the result is unfinished."""
         ref = self._task.options(num_gpus=1 if self.cfg.device == "cuda" else 0).remote(
             job.input, str(out_dir), self.cfg.model_dump_json(), job.options.get("overrides"))
         prog = out_dir / "progress.json"
+        step = 0
         while True:
             ready, _ = self.ray.wait([ref], timeout=1.0)
-            with contextlib.suppress(FileNotFoundError, json.JSONDecodeError):
+            with contextlib.suppress(FileNotFoundError, KeyError, TypeError, ValueError):
                 d = json.loads(prog.read_text())
-                progress(int(d.pop("step")), int(d.pop("total")), d)
+                step = int(d.pop("step"))
+                progress(step, int(d.pop("total")), d)
             if ready:
                 return self.ray.get(ref)
+            if should_stop is not None and should_stop():
+                self.ray.cancel(ref, force=True)
+                log.info("refine job %s: Ray task cancelled at step ~%d; it resumes from its checkpoint", job.id, step)
+                return {"finished": False, "step": step}
 
 
 def make_backend(cfg):

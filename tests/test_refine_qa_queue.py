@@ -265,3 +265,49 @@ def test_sigterm_stops_the_worker_at_the_next_step_and_the_job_resumes_identical
     res = q.result(job.id)
     a, b = np.load(ref["files"]["amass"]), np.load(res["files"]["amass"])
     assert np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])
+
+
+@pytest.mark.slow
+def test_a_stopped_worker_cancels_its_ray_task_and_the_job_resumes(tmp_path, scene_file):
+    ray = pytest.importorskip("ray")
+    import threading
+
+    from mocapd.daemon.refine_queue import LocalBackend, RayBackend
+    from mocapd.fitting.anerf.job import run_job
+
+    over = dict(TINY, iters=3000, ckpt_every=5)
+    cfg = _cfg(tmp_path, backend="ray")
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file, {"overrides": over})
+    try:
+        w = RefineWorker(cfg, q, backend=RayBackend(cfg, num_cpus=1))
+        t = threading.Thread(target=w.run)
+        t.start()
+        t0 = time.time()
+        while (q.read_status().get("step") or 0) < 10 and time.time() - t0 < 120 and t.is_alive():
+            time.sleep(0.05)
+        w.stop.set()
+        t.join(timeout=30)
+        assert not t.is_alive(), "the worker waited for the Ray task to end"
+    finally:
+        ray.shutdown()
+    assert q.result(job.id) is None
+    assert json.loads((q.dir / "running" / f"{job.id}.json").read_text())["attempts"] == 0
+    # the rest, locally, from the checkpoint the cancelled task left: the same files as one run
+    # (with its end brought forward: a run of N steps is the first N steps of a longer one)
+    import torch
+
+    ck = q.out_dir(job) / "checkpoint.pt"
+    st = torch.load(ck, weights_only=True)
+    assert 0 < st["step"] < over["iters"]
+    over_short = dict(over, iters=int(st["step"]) + 15)
+    st["settings"]["iters"] = over_short["iters"]
+    torch.save(st, ck)
+    for p in q.dir.glob("running/*.json"):
+        d = json.loads(p.read_text())
+        d["options"]["overrides"] = over_short
+        p.write_text(json.dumps(d))
+    RefineWorker(cfg, q, backend=LocalBackend(cfg)).run(once=True)
+    ref = run_job(scene_file, tmp_path / "ref", cfg, overrides=over_short, show_progress=False)
+    a, b = np.load(ref["files"]["amass"]), np.load(q.result(job.id)["files"]["amass"])
+    assert np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])
