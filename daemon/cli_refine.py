@@ -91,7 +91,13 @@ def main(args) -> int:
         if not args.recording:
             print("mocapd refine submit: which recording?", file=sys.stderr)
             return 2
-        job = RefineQueue(cfg.queue_dir).submit(args.recording)
+        if args.device:
+            print("mocapd refine submit: --device is the worker's (refine.device in its config)", file=sys.stderr)
+            return 2
+        # --preset/--iters/--max-side travel with the job (the worker's config has the rest)
+        over = {k: v for k, v in (("preset", args.preset), ("iters", args.iters), ("max_side", args.max_side))
+                if v is not None}
+        job = RefineQueue(cfg.queue_dir).submit(args.recording, {"overrides": over} if over else None)
         print(job.id)
         return 0
     if args.target == "worker":

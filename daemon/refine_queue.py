@@ -494,7 +494,11 @@ class RefineWorker:
             if getattr(self.cfg, "metrics_port", None) is not None:
                 from mocapd.daemon.metrics import MetricsServer
 
-                server = MetricsServer(RefineMetrics(self.queue).registry, "127.0.0.1", self.cfg.metrics_port)
+                try:
+                    server = MetricsServer(RefineMetrics(self.queue).registry, "127.0.0.1", self.cfg.metrics_port)
+                except OSError as e:
+                    raise ConfigError(f"refine.metrics_port = {self.cfg.metrics_port}: cannot serve the refine "
+                                      f"metrics on 127.0.0.1: {e.strerror or e}") from e
                 stack.callback(server.close)
                 self.metrics_url = server.url
                 log.info("refine metrics on %s", server.url)

@@ -311,3 +311,36 @@ def test_a_stopped_worker_cancels_its_ray_task_and_the_job_resumes(tmp_path, sce
     ref = run_job(scene_file, tmp_path / "ref", cfg, overrides=over_short, show_progress=False)
     a, b = np.load(ref["files"]["amass"]), np.load(q.result(job.id)["files"]["amass"])
     assert np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])
+
+
+def test_submit_options_travel_with_the_job(tmp_path, scene_file):
+    """`mocapd refine submit X --iters N` must refine with N iterations, not the worker's default."""
+    cfg = _cfg(tmp_path)
+    toml = tmp_path / "q.toml"
+    toml.write_text(f'[refine]\nqueue_dir = "{cfg.queue_dir}"\n')
+    base = [sys.executable, "-m", "mocapd.daemon.cli", "refine", "submit", str(scene_file), "-c", str(toml)]
+    r = subprocess.run(base + ["--iters", "3", "--max-side", "16"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    q = RefineQueue(cfg.queue_dir)
+    (job,) = q.jobs("pending")
+    assert job.id == r.stdout.strip() and job.options["overrides"] == {"iters": 3, "max_side": 16}
+    r = subprocess.run(base + ["--device", "cuda"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "worker" in r.stderr and len(q.jobs()) == 1
+    d = json.loads(job.path.read_text())  # the rest of TINY, so that the job is quick
+    d["options"]["overrides"] = {**TINY, **d["options"]["overrides"]}
+    job.path.write_text(json.dumps(d))
+    RefineWorker(cfg, q).run(once=True)
+    assert q.result(job.id)["report"]["iters"] == 3
+
+
+def test_a_busy_metrics_port_is_a_named_config_error(tmp_path):
+    import socket
+
+    from mocapd.daemon.errors import ConfigError
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        with pytest.raises(ConfigError, match=f"refine.metrics_port = {port}"):
+            RefineWorker(_cfg(tmp_path, metrics_port=port)).run(once=True)
