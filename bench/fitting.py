@@ -312,6 +312,34 @@ def run_streaming(body, n_seq: int, T: int, seed: int, iters: int):
         m = {k: np.mean([x[k] for x in ms]) * (1 if k == "ang" else 1000) for k in ms[0]}
         rows.append((f"motion, {noise} mm", "mocapd fit (2 passes)", m, np.percentile(tms, 50),
                      np.percentile(tms, 99)))  # fmt: skip
+    # gross 3D outliers (a triangulation that mixed up the legs across views): 3 % of the
+    # keypoints moved 0.5-1.0 m, on top of 20 mm noise; the outlier gate on and off
+    import mocapd.fitting.streaming as sm
+
+    for name, gate in ((f"stream LM{iters}", sm.OUTLIER_M), (f"stream LM{iters}, no gate", np.inf)):
+        ms, tms = [], []
+        orng = np.random.default_rng(seed + 2)
+        for th, be, tr in seqs:
+            f = StreamingFitter(body, FittingConfig(iters=iters, solver="lm"))
+            f.kama = kama
+            kp, conf = add_noise(body.keypoints(th.reshape(T, 72), be, tr), 20, 0.0, orng)
+            hit = orng.uniform(size=kp.shape[:2]) < 0.03
+            d = orng.normal(size=kp.shape)
+            d *= (orng.uniform(0.5, 1.0, size=kp.shape[:2]) / np.linalg.norm(d, axis=-1))[..., None]
+            kp = np.where(hit[..., None], kp + d, kp)
+            old, sm.OUTLIER_M = sm.OUTLIER_M, gate
+            try:
+                for i in range(T):
+                    k3 = Keypoints3D(timestamp_ns=i, xyz_m=kp[i], conf=conf[i], frame="camera:c")
+                    p, t = timed(f.fit, k3)
+                    if i >= 5:
+                        ms.append(metrics(body, (th[i], be[i], tr[i]), FitState(p.pose_aa, p.betas, p.scale, p.trans_m),
+                                          with_vertices=False))  # fmt: skip
+                        tms.append(t)
+            finally:
+                sm.OUTLIER_M = old
+        m = {k: np.mean([x[k] for x in ms]) * (1 if k == "ang" else 1000) for k in ms[0]}
+        rows.append(("motion, 3% outliers", name, m, np.percentile(tms, 50), np.percentile(tms, 99)))
     # steady state: the streaming fitter after its shape window (betas fixed), 120-frame
     # motions, frames from SHAPE_FRAMES + 5 on
     from mocapd.fitting.streaming import SHAPE_FRAMES

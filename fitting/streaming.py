@@ -37,12 +37,16 @@ from mocapd.fitting.kama import Kama, sanitize
 from mocapd.fitting.refine import FitState, FrameData, Refiner, View
 from mocapd.fitting.types import N_BETAS, N_JOINTS, BodyPose, Keypoints3D
 
-__all__ = ["StreamingFitter", "MIN_KEYPOINTS", "REINIT_RMS_M", "views_for"]
+__all__ = ["StreamingFitter", "MIN_KEYPOINTS", "OUTLIER_M", "REINIT_RMS_M", "views_for"]
 
 log = logging.getLogger(__name__)
 
 MIN_KEYPOINTS = 6
 REINIT_RMS_M = 0.06
+# a 3D keypoint farther than this from the fitted body's keypoint is an outlier for the frame
+# (dropped, and the frame fitted again without it): keypoint noise is a few cm, and a body
+# cannot stretch to a point 20 cm off
+OUTLIER_M = 0.2
 # With a free shape, the betas are refined for this many tracked frames (the shape posterior
 # accumulating over them); then the estimate is kept fixed (a person's shape does not change;
 # the fit gets cheaper).
@@ -303,9 +307,14 @@ class StreamingFitter:
             fd = FrameData(X, conf, views, shape_prior=sp)
         t1 = time.perf_counter()
         st, fk = self._solve(init, fd)
-        if warm and self._rms(st, fk, X, conf) > REINIT_RMS_M:
-            fd = FrameData(X, conf, views, shape_prior=sp)
-            st, fk = self._solve(self._kama(X, conf, timings), fd)
+        if warm and (rms := self._rms(st, fk, X, conf)) > REINIT_RMS_M:
+            fd2 = FrameData(X, conf, views, shape_prior=sp)
+            st2, fk2 = self._solve(self._kama(X, conf, timings), fd2)
+            if self._rms(st2, fk2, X, conf) < rms:  # else the warm start stays: it fits better
+                st, fk, fd = st2, fk2, fd2
+        if self.cfg.iters > 0 and (gated := self._gate_outliers(st, fk, fd)) is not None:
+            fd = gated
+            st, fk = self._solve(st, fd)
         timings["refine"] = (time.perf_counter() - t1) * 1e3
         finite = np.isfinite(st.theta).all() and np.isfinite(st.trans).all()
         if not (finite and np.isfinite(st.scale)):
@@ -316,6 +325,22 @@ class StreamingFitter:
         self._update_shape(st, fd)
         timings["fit"] = (time.perf_counter() - t0) * 1e3
         return self._pose(kp, st, tracking, timings, fk)
+
+    def _gate_outliers(self, st: FitState, fk, fd: FrameData) -> FrameData | None:
+        """The frame's data without the 3D keypoints the fitted body cannot reach (farther
+        than :data:`OUTLIER_M` from its keypoint: a triangulation that mixed up a left and a
+        right leg across views, a wrong person), their 2D keypoints in every view with them;
+        None when there are none, or when so many are that the fit itself is the doubtful
+        part (fewer than :data:`MIN_KEYPOINTS` would remain)."""
+        if fk is None:
+            fk = self._forward(st.theta, st.betas)
+        r = np.linalg.norm(fk.kp * st.scale + st.trans - fd.x, axis=1)
+        out = (fd.conf > 0) & (r > OUTLIER_M)
+        if not out.any() or np.count_nonzero((fd.conf > 0) & ~out) < MIN_KEYPOINTS:
+            return None
+        conf = np.where(out, 0.0, fd.conf)
+        views = [View(v.K, v.R, v.t, v.uv, np.where(out, 0.0, v.conf), v.weight) for v in fd.views]
+        return FrameData(fd.x, conf, views, theta_prev=fd.theta_prev, shape_prior=fd.shape_prior)
 
     def _update_shape(self, st: FitState, fd: FrameData) -> None:
         """The shape posterior after this frame: mean = the frame's betas (fitted with the

@@ -170,6 +170,56 @@ def test_l2d_unit_does_not_depend_on_resolution_distance_or_view_count(toy):
             np.testing.assert_allclose(p.keypoints_m, base.keypoints_m, atol=1e-7)
 
 
+def test_3d_outliers_are_dropped_for_the_frame(toy):
+    """A keypoint the body cannot reach (a triangulation that mixed up the legs: the toe
+    0.8 m off) is dropped for the frame and the frame fitted again: the rest of the body
+    fits as if it were missing; with the gate off it drags the fit."""
+    import mocapd.fitting.streaming as sm
+
+    th, trans = _motion(6, seed=9)
+    toe = 20  # l_big_toe
+    def run(outlier_m):
+        f = StreamingFitter(toy, FittingConfig(iters=5, solver="lm"))
+        errs = []
+        for t in range(6):
+            xyz = toy.keypoints(th[t], None, trans[t])[0]
+            bad = xyz.copy()
+            if t >= 3:
+                bad[toe] += [0.8, 0.0, 0.0]
+            old, sm.OUTLIER_M = sm.OUTLIER_M, outlier_m
+            try:
+                p = f.fit(Keypoints3D(timestamp_ns=t, xyz_m=bad, conf=np.ones(26), frame="world"))
+            finally:
+                sm.OUTLIER_M = old
+            keep = np.arange(26) != toe
+            errs.append(np.linalg.norm(p.keypoints_m[keep] - xyz[keep], axis=1).mean())
+        return np.array(errs)
+    gated, ungated = run(0.2), run(np.inf)
+    assert gated[3:].max() < 0.01 and ungated[3:].min() > 2 * gated[3:].max(), (gated, ungated)
+
+
+def test_a_reinit_that_fits_worse_is_not_taken(toy, monkeypatch):
+    """A warm start ending above REINIT_RMS_M is tried again from KAMA, and the KAMA-started
+    fit is kept only if it fits better (before, it replaced the warm fit unconditionally)."""
+    import mocapd.fitting.streaming as sm
+    from mocapd.fitting.refine import FitState
+
+    th, trans = _motion(3, seed=10)
+    f = StreamingFitter(toy, FittingConfig(iters=5, solver="lm"))
+    f.fit(_kp(toy, th[0], trans[0], 0))
+    monkeypatch.setattr(sm, "REINIT_RMS_M", 0.0)  # every warm start is re-tried
+    calls = []
+
+    def bad_kama(X, conf, timings):  # a start facing backwards, 1 m off: fits worse
+        calls.append(1)
+        return FitState(np.zeros((24, 3)), f._betas.copy(), 1.0, X.mean(0) + 1.0)
+
+    monkeypatch.setattr(f, "_kama", bad_kama)
+    kp = _kp(toy, th[1], trans[1], 1)
+    p = f.fit(kp)
+    assert calls and np.linalg.norm(p.keypoints_m - kp.xyz_m, axis=1).mean() < 0.01
+
+
 def test_shape_is_estimated_then_fixed(toy, monkeypatch):
     import mocapd.fitting.streaming as sm
 
