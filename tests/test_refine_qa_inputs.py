@@ -219,3 +219,20 @@ def test_outputs_open_in_replay_numpy_and_a_bvh_parser(tmp_path, toy_body, toy_b
     assert r.returncode == 0, r.stderr[-2000:]
     assert (tmp_path / "replayed.npz").exists()
     assert json.loads((tmp_path / "out" / "result.json").read_text())["files"] == res["files"]
+
+
+def test_only_the_frames_the_poses_use_are_decoded(tmp_path, toy_body, monkeypatch):
+    """A long recording must not be decoded whole into memory (a minute of four 1080p views
+    is ~90 GB of pixels): with max_frames=2 only those frames (and one per view, for its
+    size) are decoded, and the scene is the same as the first frames of the full one."""
+    import mocapd.drivers.recording as recording
+    from mocapd.fitting.anerf.job import scene_from_recording
+
+    rec = make_recording(tmp_path / "long.mcap", toy_body, n_frames=12)
+    full = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body)
+    calls = []
+    real = recording.decode_image
+    monkeypatch.setattr(recording, "decode_image", lambda *a, **k: calls.append(1) or real(*a, **k))
+    sc = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body, max_frames=2)
+    assert len(calls) <= 2 * 2 + 2, len(calls)
+    assert np.array_equal(sc.images, full.images[:2]) and np.array_equal(sc.masks, full.masks[:2])

@@ -56,7 +56,10 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     from mocapd.drivers.recording import read_recording
     from mocapd.fitting import load_body_model
 
-    rec = read_recording(path)
+    # frames are not all decoded (a minute of four 1080p views is ~90 GB of pixels):
+    # one pass notes each frame's time, a second decodes only the frames the poses use
+    rec = read_recording(path, images=False)
+    index = _FrameIndex(path, rec)
     # why a recording lacks what a job needs is often that it was cut short
     cut = "" if rec.complete else (f" (the recording is truncated: {rec.report.error}; {rec.report.messages} "
                                    f"messages read, {rec.lost_bytes} bytes lost)")
@@ -68,7 +71,7 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
         poses = poses[::stride]
     if max_frames and len(poses) > max_frames:
         poses = poses[:max_frames]
-    names = [c for c in (cameras or rec.cameras) if rec.frames.get(c)]
+    names = [c for c in (cameras or index.cameras) if index.ts.get(c) is not None]
     if not names:
         raise RecordingError(f"{path}: no camera frames{cut}")
     frame_kind = poses[0].frame
@@ -78,15 +81,14 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     # camera models at the working resolution
     cams, per_cam = [], []
     for n in names:
-        frames = rec.frames[n]
-        cm = rec.calibration.get(n) or frames[0].camera_model
+        cm = rec.calibration.get(n)
         if cm is None:
             raise RecordingError(f"{path}: camera {n} has no calibration{cut}")
         if frame_kind.startswith("camera:"):
             if frame_kind != f"camera:{n}":
                 continue  # poses in another camera's frame: that view cannot be used
             cm = _identity_camera(cm)
-        w, h = frames[0].size_wh
+        w, h = index.size[n]
         if cm.size_wh != (w, h):
             # as the realtime path adapts it (a resolution change scales K; the demo's
             # 1080 px wide videos of a 1088 px sensor are a crop, K unchanged)
@@ -98,7 +100,7 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
             s = min(1.0, max_side / max(w, h))
             size = (max(1, round(w * s)), max(1, round(h * s)))
         cams.append(scale_camera(cm, 1.0, size))
-        per_cam.append(frames)
+        per_cam.append(n)
     if not cams:
         raise RecordingError(f"{path}: poses are in {frame_kind}, which no camera matches")
     C = len(cams)
@@ -106,29 +108,38 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     images = np.zeros((F, C, H, W, 3), np.uint8)
     masks = np.zeros((F, C, H, W), bool)
     valid = np.zeros((F, C), bool)
-    kp_masks = {n: {k.timestamp_ns: k.mask for k in rec.keypoints.get(n, []) if k.mask is not None} for n in names}
-    for c, (cam, frames) in enumerate(zip(cams, per_cam, strict=False)):
-        fts = np.array([fr.timestamp_ns for fr in frames], np.int64)
+    kp_ts = {n: {k.timestamp_ns for k in rec.keypoints.get(n, [])} for n in per_cam}
+    want: dict[tuple[str, int], list[int]] = {}  # (camera, frame number in the file) -> scene frames
+    for c, n in enumerate(per_cam):
+        fts = index.ts[n]
         for f, p in enumerate(poses):
             i = int(np.argmin(np.abs(fts - p.timestamp_ns)))
             if abs(int(fts[i]) - int(p.timestamp_ns)) > match_tol_ms * 1e6:
                 continue
-            img = frames[i].image_bgr
-            if img.shape[1] != W or img.shape[0] != H:
-                img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
-            images[f, c] = img[..., ::-1]
-            km = kp_masks.get(cam.name, {}).get(frames[i].timestamp_ns)
-            if km is not None:
-                masks[f, c] = cv2.resize(km.astype(np.float32), (W, H)) > 0.5
-            else:
-                masks[f, c] = mask_from_joints(cam, p.joints_m, np.asarray(body.parents), radius_m=0.15)
+            want.setdefault((n, i), []).append(f)
             valid[f, c] = True
+    col = {n: c for c, n in enumerate(per_cam)}
+    got_masks = {}  # the last mask of a frame wins, as in read_recording
+    for kind, n, i, a in index.decode(want, kp_ts):
+        if kind == "mask":
+            got_masks[(n, i)] = cv2.resize(a, (W, H)) > 0.5
+            continue
+        if a.shape[1] != W or a.shape[0] != H:
+            a = cv2.resize(a, (W, H), interpolation=cv2.INTER_AREA)
+        for f in want[(n, i)]:
+            images[f, col[n]] = a[..., ::-1]
+    for (n, i), fs in want.items():
+        c = col[n]
+        for f in fs:
+            km = got_masks.get((n, i))
+            masks[f, c] = km if km is not None else mask_from_joints(cams[c], poses[f].joints_m,
+                                                                      np.asarray(body.parents), radius_m=0.15)
     if not valid.any():
         raise RecordingError(f"{path}: no frame matches a pose within {match_tol_ms} ms{cut}")
     keep = valid.any(0)
     if not keep.all():  # a view whose clock is off (or that stopped early) cannot help: leave it out
         for c in np.flatnonzero(~keep):
-            fts = np.array([fr.timestamp_ns for fr in per_cam[c]], np.int64)
+            fts = index.ts[per_cam[c]]
             near = min(abs(int(fts[np.argmin(np.abs(fts - p.timestamp_ns))]) - int(p.timestamp_ns)) for p in poses)
             log.warning("%s: camera %s has no frame within %g ms of any pose (nearest %.0f ms): left out",
                         path, cams[c].name, match_tol_ms, near / 1e6)
@@ -147,6 +158,59 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
         meta={"source": str(path), "pose_topic": pose_topic, "frame": frame_kind, "cameras": [c.name for c in cams],
               "seqs": [int(p.seq) for p in poses], "body": getattr(body, "name", "")},
     )
+
+
+class _FrameIndex:
+    """The frames of a recording without their pixels: per camera the capture time of
+    each image in file order (``ts``) and the image size (``size``, of its first frame);
+    ``decode`` then yields only the frames asked for, with their person masks."""
+
+    def __init__(self, path, rec):
+        from mocapd.drivers.recording import decode_image, iter_recording, payload_ns
+
+        self.path = path
+        topics = [t for t in rec.topics if len(t.strip("/").split("/")) == 2 and t.endswith("/image")]
+        ts: dict[str, list[int]] = {}
+        self.size: dict[str, tuple[int, int]] = {}
+        for m in iter_recording(path, topics=set(topics)):
+            if m.schema != "foxglove.CompressedImage":
+                continue
+            n = m.topic.strip("/").split("/")[0]
+            ts.setdefault(n, []).append(payload_ns(m.payload, m.log_time_ns))
+            if n not in self.size:
+                h, w = decode_image(m.payload).shape[:2]
+                self.size[n] = (w, h)
+        self.ts = {n: np.array(v, np.int64) for n, v in ts.items()}
+        self.cameras = sorted(self.ts)
+
+    def decode(self, want: dict[tuple[str, int], list], kp_ts: dict[str, set]):
+        """("image" | "mask", camera, frame number, array) for each (camera, frame number)
+        in want, as each is read (nothing else is decoded or kept). A mask is the
+        recording's /<camera>/mask at the frame's time when keypoints were recorded
+        then too (as read_recording attaches them to the keypoints)."""
+        from mocapd.drivers.recording import decode_image, iter_recording, payload_ns
+
+        cams = {n for n, _ in want}
+        topics = {f"/{n}/image" for n in cams} | {f"/{n}/mask" for n in cams}
+        at: dict[tuple[str, int], list[int]] = {}  # (camera, time) -> frame numbers wanted
+        for n, i in want:
+            at.setdefault((n, int(self.ts[n][i])), []).append(i)
+        count = dict.fromkeys(cams, 0)
+        for m in iter_recording(self.path, topics=topics):
+            if m.schema != "foxglove.CompressedImage":
+                continue
+            n, kind = m.topic.strip("/").split("/")
+            if kind == "image":
+                i = count[n]
+                count[n] += 1
+                if (n, i) in want:
+                    yield "image", n, i, decode_image(m.payload)
+                continue
+            t = payload_ns(m.payload, m.log_time_ns)
+            if (n, t) in at and t in kp_ts.get(n, ()):
+                mk = decode_image(m.payload, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+                for i in at[(n, t)]:
+                    yield "mask", n, i, mk
 
 
 def _fps(ts: np.ndarray) -> float:
