@@ -39,16 +39,18 @@ def _cfg(args):
 
     cfg = load_config(args.config)
     r = cfg.refine
-    upd = {}
-    if args.preset:
-        upd["preset"] = args.preset
-    if args.iters:
-        upd["iters"] = args.iters
-    if args.device:
-        upd["device"] = args.device
-    if args.max_side:
-        upd["max_side"] = args.max_side
-    r = r.model_copy(update=upd) if upd else r
+    upd = {k: v for k, v in (("preset", args.preset), ("iters", args.iters), ("device", args.device),
+                               ("max_side", args.max_side)) if v is not None}
+    if upd:  # validated as the config's own values are (--iters 0 or --max-side 4 are errors, not ignored)
+        from pydantic import ValidationError
+
+        from mocapd.daemon.errors import ConfigError
+
+        try:
+            r = type(r).model_validate({**r.model_dump(), **upd})
+        except ValidationError as e:
+            bad = "; ".join(f"--{'-'.join(map(str, x['loc'])).replace('_', '-')}: {x['msg']}" for x in e.errors())
+            raise ConfigError(bad) from e
     qd = cfg.resolve_path(r.queue_dir) if args.config else Path(r.queue_dir)
     return r.model_copy(update={"queue_dir": str(qd)})
 

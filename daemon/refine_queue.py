@@ -472,6 +472,9 @@ class RefineWorker:
             done = self.queue.fail(job, f"{type(e).__name__}: {e}")
             self.queue.write_status(state="idle", job=None)
             return done
+        if not res.get("finished", True) and not self.stop.is_set():
+            return self.queue.fail(job, f"the job ended unfinished at step {res.get('step')} without being asked "
+                                        f"to stop; its folder {out} is kept")
         if not res.get("finished", True):  # asked to stop: stays in running/, resumed by the next worker
             self._count_attempt(job, -1)
             self.queue.write_status(state="stopping", job=None)

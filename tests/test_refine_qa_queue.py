@@ -344,3 +344,25 @@ def test_a_busy_metrics_port_is_a_named_config_error(tmp_path):
         port = s.getsockname()[1]
         with pytest.raises(ConfigError, match=f"refine.metrics_port = {port}"):
             RefineWorker(_cfg(tmp_path, metrics_port=port)).run(once=True)
+
+
+def test_bad_command_line_values_are_errors_not_ignored(tmp_path, scene_file):
+    for bad, what in [(["--iters", "0"], "--iters"), (["--max-side", "4"], "--max-side")]:
+        r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "refine", str(scene_file), "--out",
+                            str(tmp_path / "o"), "--no-progress", *bad], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and what in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+class _Unfinished:
+    def run(self, job, out_dir, progress):
+        return {"finished": False, "step": 3}
+
+
+def test_a_job_that_ends_unfinished_unasked_is_failed_not_left_running(tmp_path, scene_file):
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file, {"overrides": TINY})
+    RefineWorker(cfg, q, backend=_Unfinished()).run(once=True)
+    assert not q.jobs("running")
+    assert "unfinished at step 3" in json.loads((q.dir / "failed" / f"{job.id}.json").read_text())["error"]
