@@ -3,6 +3,7 @@ bad checkpoints, the configured body model, and the outputs opened by other tool
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import subprocess
@@ -47,7 +48,8 @@ def scene_file(tmp_path_factory):
     return p
 
 
-def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1_offset_ns: int = 0) -> Path:
+def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1_offset_ns: int = 0,
+                   bad: dict | None = None) -> Path:
     """A small MCAP recording as the realtime path writes it: calibration, frames of
     two cameras, realtime poses (those of ``body``)."""
     from mocapd.drivers.frame import Frame
@@ -65,9 +67,9 @@ def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1
                                       ts + (cam1_offset_ns if c == 1 else 0), seq=f, camera_model=cam))
             if poses:
                 aa, tr = scene.pose_aa[f].reshape(72), scene.trans[f]
-                rec.write_pose(BodyPose(ts, aa.reshape(24, 3), np.zeros(10), tr, 1.0,
-                                        body.joints(aa, None, tr[None])[0], body.keypoints(aa, None, tr[None])[0],
-                                        seq=f))
+                pose = BodyPose(ts, aa.reshape(24, 3), np.zeros(10), tr, 1.0, body.joints(aa, None, tr[None])[0],
+                                body.keypoints(aa, None, tr[None])[0], seq=f)
+                rec.write_pose(dataclasses.replace(pose, **(bad or {}).get(f, {})))
     return path
 
 
@@ -108,6 +110,22 @@ def test_a_camera_with_no_frame_near_any_pose_is_left_out_by_name(tmp_path, toy_
     assert [c.name for c in sc.cameras] == ["cam0"] and sc.images.shape[1] == 1 and sc.valid.all()
     assert sc.background.shape[0] == 1
     assert any("cam1" in r.getMessage() and "left out" in r.getMessage() for r in caplog.records)
+
+
+def test_poses_of_a_failed_fit_are_left_out(tmp_path, toy_body):
+    """A failed fit is recorded with a NaN scale (or translation): such a frame is
+    left out, not turned into NaN joints that ruin the whole job."""
+    from mocapd.fitting.anerf.job import scene_from_recording
+
+    nan = float("nan")
+    rec = make_recording(tmp_path / "take.mcap", toy_body, n_frames=4,
+                         bad={1: {"scale": nan}, 2: {"trans_m": np.full(3, nan)}})
+    sc = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body)
+    assert sc.meta["seqs"] == [0, 3] and np.isfinite(sc.scale).all() and np.isfinite(sc.trans).all()
+    allbad = make_recording(tmp_path / "bad.mcap", toy_body, n_frames=2,
+                            bad={0: {"scale": nan}, 1: {"scale": nan}})
+    with pytest.raises(RecordingError, match="none of its 2 poses"):
+        scene_from_recording(allbad, _cfg(tmp_path), max_side=24, body=toy_body)
 
 
 def test_unwritable_output_folder_is_named(tmp_path, scene_file):

@@ -64,9 +64,17 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     cut = "" if rec.complete else (f" (the recording is truncated: {rec.report.error}; {rec.report.messages} "
                                    f"messages read, {rec.lost_bytes} bytes lost)")
     poses = sorted(rec.poses.get(pose_topic, []), key=lambda p: p.timestamp_ns)
-    poses = [p for p in poses if np.isfinite(p.pose_aa).all() and p.tracking != "lost"]
+    n_all = len(poses)
+    poses = [p for p in poses if p.tracking != "lost" and np.isfinite(p.pose_aa).all()
+             and np.isfinite(p.trans_m).all() and np.isfinite(p.scale) and np.isfinite(p.betas).all()
+             and np.isfinite(p.joints_m).all()]  # a failed fit is recorded with NaNs: nothing to refine
+    if len(poses) < n_all:
+        log.info("%s: %d of %d poses on %s are lost or not finite; refining the other %d",
+                 path, n_all - len(poses), n_all, pose_topic, len(poses))
     if not poses:
-        raise RecordingError(f"{path}: no poses on {pose_topic} to refine{cut}")
+        what = f"none of its {n_all} poses on {pose_topic} is tracked and finite" if n_all else \
+            f"no poses on {pose_topic} to refine"
+        raise RecordingError(f"{path}: {what}{cut}")
     if stride > 1:
         poses = poses[::stride]
     if max_frames and len(poses) > max_frames:
