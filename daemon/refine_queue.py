@@ -155,6 +155,21 @@ class RefineQueue:
                     bad.append((p, str(e)))
         return bad
 
+    def remove_stale_temporaries(self, age_s: float = 600.0) -> list[Path]:
+        """Delete the temporary files of writes that were killed before their rename
+        (the file they were to replace is whole); returns them."""
+        gone = []
+        now = time.time()
+        for d in (self.dir, *(self.dir / s for s in STATES)):
+            for p in d.glob(".*.tmp"):
+                with contextlib.suppress(FileNotFoundError):
+                    if now - p.stat().st_mtime >= age_s:
+                        p.unlink()
+                        gone.append(p)
+        if gone:
+            log.info("removed %d temporary file(s) of interrupted writes in %s", len(gone), self.dir)
+        return gone
+
     def set_aside_damaged(self, grace_s: float = DAMAGED_GRACE_S) -> list[Path]:
         """Move each damaged pending/running job file (older than grace_s) to
         failed/<name>.damaged, bytes unchanged, with a failed/<name> record of why.
@@ -506,6 +521,7 @@ class RefineWorker:
                 self.metrics_url = server.url
                 log.info("refine metrics on %s", server.url)
             self.queue.write_status(state="idle", pid=os.getpid(), job=None, host=socket.gethostname())
+            self.queue.remove_stale_temporaries()
             self.queue.set_aside_damaged()
             for job in self.queue.jobs("running"):  # a previous worker died mid-job: resume it
                 if self.stop.is_set():

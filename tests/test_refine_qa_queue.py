@@ -366,3 +366,21 @@ def test_a_job_that_ends_unfinished_unasked_is_failed_not_left_running(tmp_path,
     RefineWorker(cfg, q, backend=_Unfinished()).run(once=True)
     assert not q.jobs("running")
     assert "unfinished at step 3" in json.loads((q.dir / "failed" / f"{job.id}.json").read_text())["error"]
+
+
+def test_a_write_killed_before_its_rename_loses_nothing_and_is_cleaned_up(tmp_path, scene_file):
+    """Kill during a queue write: the job file is whole (atomic rename), the worker runs it,
+    and the left-over temporary is removed once old."""
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file, {"overrides": TINY})
+    whole = job.path.read_text()
+    tmp = job.path.with_name(f".{job.path.name}.99999.1.tmp")  # what _atomic_json leaves when killed
+    tmp.write_text(whole[: len(whole) // 2])
+    fresh = q.dir / f".{'status.json'}.99998.1.tmp"
+    fresh.write_text("{")  # a write in progress right now: left alone
+    _old(tmp)
+    assert [j.id for j in q.jobs()] == [job.id] and q.damaged() == []
+    RefineWorker(cfg, q).run(once=True)
+    assert q.result(job.id)["finished"]
+    assert not tmp.exists() and fresh.exists()
