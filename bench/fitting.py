@@ -394,7 +394,13 @@ def demo_keypoints(n_frames: int):
                 uv[c, i], conf[c, i] = k.uv_px, k.conf
         cap.release()
     w = np.where(conf > 0.3, conf, 0.0)
-    xyz, c3, used = triangulate([cams[n] for n in names], uv.reshape(4, -1, 2), w.reshape(4, -1))
+    from mocapd.calibration.triangulate import correct_swaps
+    from mocapd.daemon.pipeline import SWAP_GROUPS
+
+    cl = [cams[n] for n in names]
+    for i in range(n_frames):  # as the pipeline's fusion does: a view's left/right mix-ups undone
+        uv[:, i], w[:, i], _ = correct_swaps(cl, uv[:, i], w[:, i], SWAP_GROUPS)
+    xyz, c3, used = triangulate(cl, uv.reshape(4, -1, 2), w.reshape(4, -1))
     X = xyz.reshape(n_frames, 26, 3)
     C = np.where(np.isfinite(X).all(-1), c3.reshape(n_frames, 26), 0.0)
     X = np.nan_to_num(X)

@@ -198,6 +198,85 @@ def triangulate(
     return xyz, conf_out, used
 
 
+def correct_swaps(
+    cams: list[CameraModel],
+    uv: np.ndarray,
+    conf: np.ndarray,
+    groups: list[list[tuple[int, int]]],
+    min_conf: float = 0.3,
+    max_error_px: float | None = None,
+    ratio: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Left/right label swaps of single views, found against the other views and undone.
+
+    A 2D detector that sees a person from behind or from the side often labels the left
+    leg as the right one in that view only. Per-point consensus cannot always outvote it
+    (with three views, a pair of a right and a swapped ray can reproject within the outlier
+    threshold and win a tie), so the fused keypoint lands between the legs, tens of cm off.
+    Here each view is checked against the triangulation of the others: a group of (left,
+    right) point pairs (``groups``, e.g. the legs) whose observations sit more than the
+    outlier threshold (as in :func:`triangulate`) from that reference, and less than
+    ``ratio`` times as far once the view's left and right are exchanged, is exchanged.
+    One (view, group) per round, the clearest first, until none qualifies. Needs three or
+    more views (with two, neither can be told to be the wrong one).
+
+    uv (C, N, 2) pixels, conf (C, N); -> (uv, conf) with the swaps undone (copies) and
+    ``swapped (C, G)`` bool.
+    """
+    C = len(cams)
+    uv = np.array(uv, dtype=np.float64)
+    conf = np.array(conf, dtype=np.float64)
+    swapped = np.zeros((C, len(groups)), dtype=bool)
+    if C < 3 or not groups:
+        return uv, conf, swapped
+    idx = np.array(sorted({i for g in groups for pair in g for i in pair}))
+    pos = {k: j for j, k in enumerate(idx)}
+    partner = np.arange(len(idx))
+    group = np.empty(len(idx), dtype=np.int64)
+    for gi, g in enumerate(groups):
+        for a, b in g:
+            partner[pos[a]], partner[pos[b]] = pos[b], pos[a]
+            group[pos[a]] = group[pos[b]] = gi
+    thr = [DEFAULT_ERROR_FRAC * max(c.size_wh) if max_error_px is None else float(max_error_px) for c in cams]
+    Rt = _extrinsics(cams)
+    f_px = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams])
+    for _ in range(C * len(groups)):
+        xn = undistort_views(cams, uv[:, idx])
+        w = np.where(np.isfinite(xn).all(-1) & (conf[:, idx] > min_conf), conf[:, idx], 0.0)
+        # the common case first: all views agree on every point (no view can be swapped)
+        err, _z = _residuals_px(Rt, f_px, _dlt(Rt, xn, w), xn)
+        if not ((w > 0) & np.isfinite(err) & (err >= np.array(thr)[:, None])).any():
+            break
+        best = None
+        for v in range(C):
+            others = [c for c in range(C) if c != v]
+            X = _dlt(Rt[others], xn[others], w[others])  # the reference: the other views' DLT
+            seen = np.isfinite(X).all(-1)
+            if seen.sum() < 2:
+                continue
+            P = np.full((len(idx), 2), np.nan)
+            P[seen] = cams[v].project(X[seen])
+            obs = uv[v, idx]
+            e_as = np.linalg.norm(P - obs, axis=-1)  # each observation against its own point
+            e_sw = np.linalg.norm(P[partner] - obs, axis=-1)  # ... and against its partner's
+            ok = (w[v] > 0) & np.isfinite(e_as) & np.isfinite(e_sw)
+            for gi in range(len(groups)):
+                m = ok & (group == gi)
+                if m.sum() < 2:
+                    continue
+                m_as, m_sw = float(e_as[m].mean()), float(e_sw[m].mean())
+                if m_as > thr[v] and m_sw < ratio * m_as and (best is None or m_as - m_sw > best[0]):
+                    best = (m_as - m_sw, v, gi)
+        if best is None:
+            break
+        _, v, gi = best
+        for a, b in groups[gi]:
+            uv[v, [a, b]] = uv[v, [b, a]]
+            conf[v, [a, b]] = conf[v, [b, a]]
+        swapped[v, gi] = ~swapped[v, gi]
+    return uv, conf, swapped
+
+
 def reprojection_error(
     cams: list[CameraModel], xyz: np.ndarray, uv: np.ndarray, conf: np.ndarray | None = None
 ) -> np.ndarray:

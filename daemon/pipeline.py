@@ -48,7 +48,7 @@ from mocapd.daemon.errors import DeviceError, MocapError
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
 from mocapd.fitting.filters import OneEuroFilter, TrackingState
-from mocapd.fitting.types import N_KP, BodyPose, Keypoints2p5D, Keypoints3D
+from mocapd.fitting.types import HALPE_INDEX, N_KP, BodyPose, Keypoints2p5D, Keypoints3D
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +57,13 @@ _DEAD_S = 0.5  # live multi-view: a camera silent this long no longer holds fram
 
 
 # ------------------------------------------------------------------ components
+# left/right pairs a 2D detector can exchange in one view, checked as groups before
+# triangulation (calibration.triangulate.correct_swaps)
+SWAP_GROUP_NAMES = ("legs", "arms", "face")
+SWAP_GROUPS = [[(HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for n in parts] for parts in (
+    ("hip", "knee", "ankle", "big_toe", "small_toe", "heel"), ("shoulder", "elbow", "wrist"), ("eye", "ear"))]
+
+
 @dataclass
 class Components:
     """Factories of every part the pipeline joins (swap any for a fake)."""
@@ -71,6 +78,7 @@ class Components:
     make_grouper: Callable[..., Any] | None = None  # (names, tolerance_ms, max_wait_ms) -> FrameGrouper
     make_recorder: Callable[..., Any] | None = None  # (path, RecordingConfig) -> McapRecorder
     load_calibration: Callable[..., dict] | None = None  # (path) -> {name: CameraModel}
+    correct_swaps: Callable[..., tuple] | None = None  # (cams, uv, conf, groups) -> (uv, conf, swapped (C, G))
 
 
 def _missing(what: str, module: str, e: Exception):
@@ -103,6 +111,7 @@ def default_components() -> Components:
     grouper = imp("mocapd.drivers.cameras.grouping", "FrameGrouper", "frame grouping")
     recorder = imp("mocapd.drivers.recording", "McapRecorder", "recording")
     load_calib = imp("mocapd.calibration.formats", "load_calibration", "calibration files")
+    swaps = imp("mocapd.calibration.triangulate", "correct_swaps", "left/right swap correction")
 
     def make_fitter(fcfg):
         return fitter_cls(load_body(fcfg.body), fcfg, compile=getattr(fcfg, "compile", "wait"))
@@ -123,6 +132,7 @@ def default_components() -> Components:
         make_grouper=grouper,
         make_recorder=recorder,
         load_calibration=load_calib,
+        correct_swaps=swaps,
     )
 
 
@@ -582,6 +592,7 @@ class Pipeline:
         self.results = 0
         self._last_pose: BodyPose | None = None
         self.tracking = TrackingState(cfg.filter.lost_after_s)
+        self._swaps: dict[str, int] = {}  # "camera:group" -> frame sets whose labels were exchanged
         fc = cfg.filter
         self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
@@ -987,6 +998,12 @@ class Pipeline:
         cams = [self.calibration[n] for n in names]
         uv = np.stack([kps[n].uv_px for n in names])
         conf = np.stack([kps[n].conf for n in names])
+        if self.comp.correct_swaps is not None and len(names) >= 3:
+            # a view that took the left leg (arm, eye) for the right one, as the others see it
+            uv, conf, swapped = self.comp.correct_swaps(cams, uv, conf, SWAP_GROUPS)
+            for c, g in zip(*np.nonzero(swapped), strict=True):
+                key = f"{names[c]}:{SWAP_GROUP_NAMES[g]}"
+                self._swaps[key] = self._swaps.get(key, 0) + 1
         xyz, c3, used = self.comp.triangulate(cams, uv, conf, min_views=2)
         xyz = np.asarray(xyz, dtype=np.float64)
         c3 = np.asarray(c3, dtype=np.float64)
@@ -1235,6 +1252,8 @@ class Pipeline:
             "multiview": self.multiview,
             # "compiled" | "numpy" (kernels still compiling in the background) | None
             "fit_path": getattr(self.fitter, "path", None),
+            # left/right label swaps undone before triangulation, per "camera:group"
+            "swaps": dict(self._swaps),
         }
 
     def fps(self, stage: str = "publish") -> float:

@@ -239,3 +239,50 @@ def test_import_qca_rejects_garbage(tmp_path):
     p.write_text("<calibration><cameras><camera serial='a'><transform r11='1'/></camera></cameras></calibration>")
     with pytest.raises(ConfigError, match="'a'"):
         import_qca(p)
+
+
+def _person(seed=0):
+    """Halpe-26 keypoints of a walking person at the rig's centre (y up), legs apart."""
+    from mocapd.fitting.toy_body import make_toy_body
+
+    body = make_toy_body()
+    th = np.zeros((24, 3))
+    th[0] = [0.0, 0.4 + 0.3 * seed, 0.0]  # facing somewhat sideways
+    th[1, 0], th[2, 0] = -0.5, 0.4  # hips: one leg forward, one back
+    th[4, 0], th[5, 0] = 0.6, 0.3  # knees
+    th[16, 2], th[17, 2] = -0.9, 0.9  # arms down
+    return body.keypoints(th.reshape(1, 72), None, np.array([[0.0, 0.95, 0.0]]))[0]
+
+
+def test_correct_swaps_undoes_one_views_left_right_exchange():
+    """A view that took the left leg for the right one is found against the other views and
+    its labels exchanged back; plain consensus with three views lets it drag a leg away."""
+    from mocapd.calibration.triangulate import correct_swaps
+    from mocapd.daemon.pipeline import SWAP_GROUPS
+
+    rng = np.random.default_rng(5)
+    X = _person()
+    for n in (3, 4):
+        cams = ring_rig(n)
+        uv = _observations(cams, X, 0.7, rng)
+        conf = np.full((n, 26), 0.9)
+        ok_uv, ok_conf, none = correct_swaps(cams, uv, conf, SWAP_GROUPS)
+        assert not none.any() and np.array_equal(ok_uv, uv)  # nothing to undo: untouched
+        bad = uv.copy()
+        for a, b in SWAP_GROUPS[0]:  # view 1: legs exchanged
+            bad[1, [a, b]] = bad[1, [b, a]]
+        fixed, fconf, swapped = correct_swaps(cams, bad, conf, SWAP_GROUPS)
+        assert swapped[1, 0] and swapped.sum() == 1, swapped
+        np.testing.assert_array_equal(fixed, uv)
+        xyz, _, _ = triangulate(cams, fixed, fconf)
+        assert np.linalg.norm(xyz - X, axis=1).max() < 0.01
+        if n == 3:
+            xyz_bad, _, _ = triangulate(cams, bad, conf)
+            assert np.nanmax(np.linalg.norm(xyz_bad - X, axis=1)) > 0.03
+    # two views: neither can be told to be the wrong one; nothing is changed
+    cams = ring_rig(2)
+    uv = _observations(cams, X, 0.7, rng)
+    for a, b in SWAP_GROUPS[0]:
+        uv[1, [a, b]] = uv[1, [b, a]]
+    out, _, sw = correct_swaps(cams, uv, np.full((2, 26), 0.9), SWAP_GROUPS)
+    assert not sw.any() and np.array_equal(out, uv)

@@ -12,11 +12,13 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from daemon_fakes import (  # noqa: E402
+    BASE_UV,
     FakeFitter,
     FakeRig,
     FakeSink,
     calibration_for,
     config,
+    fake_triangulate,
     make_components,
     wait_until,
 )
@@ -201,6 +203,37 @@ def test_multiview_triangulates_and_degrades_when_a_camera_is_lost(grouper):
     rig.unplugged.clear()
     assert wait_until(lambda: fitter.fits[-1] == ("world", ("cam0", "cam1", "cam2")), timeout=5)
     assert pipe.stop(3)
+
+
+def test_left_right_swaps_are_undone_before_triangulation_and_counted():
+    """With 3+ calibrated views the fusion asks correct_swaps first, triangulates what it
+    returns and counts each undone swap per camera and group in stats()["swaps"]."""
+    from mocapd.daemon.pipeline import SWAP_GROUPS
+
+    names = ["cam0", "cam1", "cam2"]
+    rig = FakeRig(fps=100)
+    fitter = FakeFitter()
+    comp = make_components(rig, [FakeSink(queue_len=1000)], fitter, calibration_for(names))
+    seen = []
+
+    def swaps(cams, uv, conf, groups):
+        assert groups is SWAP_GROUPS and len(cams) == 3
+        sw = np.zeros((len(cams), len(groups)), bool)
+        sw[1, 0] = True  # "cam1 had its legs exchanged"
+        return uv + 1000.0, conf, sw
+
+    def tri(cams, uv, conf, min_views=2, **kw):
+        seen.append(uv.copy())
+        return fake_triangulate(cams, uv, conf, min_views)
+
+    comp.correct_swaps, comp.triangulate = swaps, tri
+    pipe = Pipeline(config(3, calibrated=True), comp)
+    pipe.start()
+    assert wait_until(lambda: len(fitter.fits) > 5)
+    assert pipe.stop(3)
+    n = pipe.stats()["swaps"]["cam1:legs"]
+    assert n >= 5 and set(pipe.stats()["swaps"]) == {"cam1:legs"}
+    assert all((u - BASE_UV >= 1000.0).all() for u in seen)  # what correct_swaps returned
 
 
 def test_stalled_sink_does_not_slow_capture_and_counts_drops():
