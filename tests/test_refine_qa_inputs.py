@@ -254,3 +254,19 @@ def test_only_the_frames_the_poses_use_are_decoded(tmp_path, toy_body, monkeypat
     sc = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body, max_frames=2)
     assert len(calls) <= 2 * 2 + 2, len(calls)
     assert np.array_equal(sc.images, full.images[:2]) and np.array_equal(sc.masks, full.masks[:2])
+
+
+def test_two_runs_in_one_output_folder_are_refused(tmp_path, scene_file):
+    """`mocapd refine X --out D` started twice: the second must not write D's checkpoint too."""
+    import fcntl
+
+    from mocapd.fitting.anerf.job import run_job
+
+    out = tmp_path / "job"
+    out.mkdir()
+    with open(out / "job.lock", "a+") as fh:  # the first run holds the folder
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(RecordingError, match="another refine job is running"):
+            run_job(scene_file, out, _cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert not (out / "checkpoint.pt").exists()
+    assert run_job(scene_file, out, _cfg(tmp_path), overrides=TINY, show_progress=False)["finished"]

@@ -16,6 +16,7 @@ worker and a Ray worker write the same files.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -304,14 +305,38 @@ def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | N
     """Run one job to completion (resuming a checkpoint in out_dir). input_path:
     an .mcap recording or a saved scene (.npz). Returns the result dict that is
     also written as ``result.json``; with stop_at, or once should_stop() says
-    so, stops early at a checkpoint and returns {"finished": False, "step": n}."""
+    so, stops early at a checkpoint and returns {"finished": False, "step": n}.
+    One job at a time in out_dir (a second raises RecordingError)."""
+    input_path = Path(input_path)
+    out = Path(out_dir)
+    _writable_folder(out)
+    with _folder_lock(out):
+        return _run_job(input_path, out, cfg, device, progress, show_progress, overrides, body, stop_at,
+                        should_stop)
+
+
+@contextlib.contextmanager
+def _folder_lock(out: Path):
+    """One job at a time in a folder (two runs would overwrite each other's checkpoint)."""
+    import fcntl
+
+    fh = open(out / "job.lock", "a+")  # noqa: SIM115 - closed below
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as e:
+            raise RecordingError(f"{out}: another refine job is running in this folder ({out / 'job.lock'})") from e
+        yield
+    finally:
+        fh.close()
+
+
+def _run_job(input_path: Path, out: Path, cfg, device, progress, show_progress, overrides, body, stop_at,
+             should_stop) -> dict:
     import torch
 
     from mocapd.fitting.anerf.trainer import ANeRFTrainer, pick_device, settings_from_config
 
-    input_path = Path(input_path)
-    out = Path(out_dir)
-    _writable_folder(out)
     settings, max_side = settings_from_config(cfg, **(overrides or {}))
     if input_path.suffix == ".npz":
         scene = RefineScene.load(input_path)
