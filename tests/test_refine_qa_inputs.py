@@ -270,3 +270,33 @@ def test_two_runs_in_one_output_folder_are_refused(tmp_path, scene_file):
             run_job(scene_file, out, _cfg(tmp_path), overrides=TINY, show_progress=False)
     assert not (out / "checkpoint.pt").exists()
     assert run_job(scene_file, out, _cfg(tmp_path), overrides=TINY, show_progress=False)["finished"]
+
+
+@pytest.mark.parametrize("case", ["missing", "not_mcap", "empty", "no_poses"])
+def test_a_bad_recording_is_named_with_what_is_wrong(tmp_path, toy_body, case):
+    from mocapd.fitting.anerf.job import run_job
+
+    path = tmp_path / "take.mcap"
+    if case == "not_mcap":
+        path.write_text("hello\n")
+    elif case == "empty":
+        path.write_bytes(b"")
+    elif case == "no_poses":
+        make_recording(path, toy_body, poses=False)
+    with pytest.raises(RecordingError) as e:
+        run_job(path, tmp_path / "out", _cfg(tmp_path), overrides=TINY, body=toy_body, show_progress=False)
+    what = {"missing": "No such file", "not_mcap": "not an MCAP file", "empty": "not an MCAP file",
+            "no_poses": "no poses on /pose"}[case]
+    assert str(path) in str(e.value) and what in str(e.value)
+
+
+def test_a_recording_of_one_frame_is_refined(tmp_path, toy_body, toy_body_file):
+    from mocapd.fitting.anerf.job import run_job
+
+    rec = make_recording(tmp_path / "one.mcap", toy_body, n_frames=1)
+    res = run_job(rec, tmp_path / "out", _cfg(tmp_path, body=str(toy_body_file)), overrides=TINY,
+                  show_progress=False)
+    assert res["finished"] and res["frames"] == 1
+    _, channels, n, data = parse_bvh(Path(res["files"]["bvh"]).read_text())
+    assert n == 1 and data.shape == (1, channels) and np.isfinite(data).all()
+    assert np.load(res["files"]["amass"])["poses"].shape == (1, 72)
