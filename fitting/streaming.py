@@ -14,8 +14,12 @@ frame; the fitter keeps its own state (previous solution, running shape):
    gives K, distortion and extrinsics; ``kp.frame`` is "world" or
    "camera:<name>");
 5. a warm start that ends far from the keypoints (RMS above
-   :data:`REINIT_RMS_M`, e.g. after a fast turn) is redone from KAMA;
-6. with ``cfg.iters == 0`` (KAMA only) every frame is KAMA's own fit.
+   :data:`REINIT_RMS_M`, e.g. after a fast turn) is redone from KAMA, and the better
+   of the two fits is kept;
+6. 3D keypoints farther than :data:`OUTLIER_M` from the fitted body's (a triangulation
+   gone wrong) are dropped for the frame, with their 2D keypoints, and the frame fitted
+   again from there;
+7. with ``cfg.iters == 0`` (KAMA only) every frame is KAMA's own fit.
 
 Shape: a person has one shape, and the shape prior ``w_shape |beta|^2`` is counted once per
 person, not once per frame. For the first ``shape_frames`` tracked frames the betas are
