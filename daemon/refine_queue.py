@@ -313,6 +313,9 @@ def status_lines(queue_dir: str | Path) -> list[str]:
     if isinstance(r, dict):
         lines.append(f"refine: last {r.get('job')}: PSNR {_num(r.get('psnr_box_db'), '.1f')} dB, "
                      f"pose change {_num(r.get('mean_joint_mm'), '.1f')} mm")
+    f = st.get("last_failure")
+    if isinstance(f, dict):
+        lines.append(f"refine: last failure {f.get('job')}: {f.get('error')}")
     return lines + damaged
 
 
@@ -484,8 +487,10 @@ class RefineWorker:
                 log.error("refine job %s failed: %s", job.id, e)
             else:
                 log.exception("refine job %s failed", job.id)
-            done = self.queue.fail(job, f"{type(e).__name__}: {e}")
-            self.queue.write_status(state="idle", job=None)
+            err = f"{type(e).__name__}: {e}"
+            done = self.queue.fail(job, err)
+            self.queue.write_status(state="idle", job=None, last_failure={"job": job.id, "error": err,
+                                                                          "finished": time.time()})
             return done
         if not res.get("finished", True) and not self.stop.is_set():
             return self.queue.fail(job, f"the job ended unfinished at step {res.get('step')} without being asked "

@@ -172,7 +172,9 @@ def test_output_folder_the_worker_cannot_write_fails_that_job_only(tmp_path, sce
     err = json.loads((q.dir / "failed" / f"{a.id}.json").read_text())["error"]
     assert str(q.out_dir(a)) in err and "output folder" in err.replace(str(q.out_dir(a)), "")
     assert q.result(b.id)["finished"]
-    assert "failed 1" in status_lines(cfg.queue_dir)[0]
+    lines = status_lines(cfg.queue_dir)
+    assert "failed 1" in lines[0]
+    assert any(x.startswith(f"refine: last failure {a.id}: ") and str(q.out_dir(a)) in x for x in lines)  # mocapd status
 
 
 def _toml(tmp_path, cfg) -> Path:
