@@ -410,7 +410,13 @@ class RayBackend:
                 step = int(d.pop("step"))
                 progress(step, int(d.pop("total")), d)
             if ready:
-                return self.ray.get(ref)
+                try:
+                    return self.ray.get(ref)
+                except self.ray.exceptions.RayTaskError as e:  # the job's own error, not Ray's wrapping
+                    cause = getattr(e, "cause", None)
+                    if isinstance(cause, Exception):
+                        raise cause from None
+                    raise
             if should_stop is not None and should_stop():
                 self.ray.cancel(ref, force=True)
                 log.info("refine job %s: Ray task cancelled at step ~%d; it resumes from its checkpoint", job.id, step)

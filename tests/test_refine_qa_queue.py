@@ -386,3 +386,23 @@ def test_a_write_killed_before_its_rename_loses_nothing_and_is_cleaned_up(tmp_pa
     RefineWorker(cfg, q).run(once=True)
     assert q.result(job.id)["finished"]
     assert not tmp.exists() and fresh.exists()
+
+
+@pytest.mark.slow
+def test_a_ray_job_that_fails_records_the_jobs_own_error(tmp_path):
+    """Not Ray's wrapping (a remote traceback with terminal colour codes)."""
+    ray = pytest.importorskip("ray")
+    from mocapd.daemon.refine_queue import RayBackend
+
+    bad = tmp_path / "notascene.npz"
+    np.savez(bad, a=np.zeros(3))
+    cfg = _cfg(tmp_path, backend="ray")
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(bad)
+    try:
+        RefineWorker(cfg, q, backend=RayBackend(cfg, num_cpus=1)).run(once=True)
+    finally:
+        ray.shutdown()
+    err = json.loads((q.dir / "failed" / f"{job.id}.json").read_text())["error"]
+    assert err.startswith("RecordingError: ") and str(bad) in err and "not a refine scene" in err
+    assert "\x1b" not in err and "Traceback" not in err and "ray::" not in err
