@@ -206,6 +206,9 @@ class RefineQueue:
         return self.dir / "out" / job.id
 
     def _move(self, job: Job, state: str, extra: dict) -> Job:
+        if not job.path.exists():  # moved meanwhile (by hand, or by another worker): nothing to record
+            log.warning("refine job %s: %s is gone; its %s state is not recorded", job.id, job.path, state)
+            return job
         try:
             d = json.loads(job.path.read_text())
             if not isinstance(d, dict):
@@ -453,8 +456,11 @@ class RefineWorker:
     def _count_attempt(self, job: Job, by: int = 1) -> int:
         """Count one more start of a job in its file (by=-1: take back one that ended
         cleanly); returns the count. A start that never ends cleanly is a worker death."""
-        d = json.loads(job.path.read_text())
-        d["attempts"] = max(0, int(d.get("attempts", 0)) + by)
+        try:
+            d = json.loads(job.path.read_text())
+            d["attempts"] = max(0, int(d.get("attempts", 0)) + by)
+        except (OSError, ValueError, TypeError, AttributeError):  # gone or damaged: set aside elsewhere
+            return 0
         _atomic_json(job.path, d)
         return d["attempts"]
 
@@ -489,6 +495,11 @@ class RefineWorker:
             self._count_attempt(job, -1)
             raise
         except Exception as e:  # a failed job must not take the worker down
+            if getattr(e, "folder_busy", False):  # someone else runs it right now: not its fault
+                self._count_attempt(job, -1)
+                log.warning("refine job %s: %s; left queued", job.id, e)
+                self.queue.write_status(state="idle", job=None)
+                return job
             if isinstance(e, MocapError):  # a named fault of the input: no traceback needed
                 log.error("refine job %s failed: %s", job.id, e)
             else:

@@ -406,3 +406,23 @@ def test_a_ray_job_that_fails_records_the_jobs_own_error(tmp_path):
     err = json.loads((q.dir / "failed" / f"{job.id}.json").read_text())["error"]
     assert err.startswith("RecordingError: ") and str(bad) in err and "not a refine scene" in err
     assert "\x1b" not in err and "Traceback" not in err and "ray::" not in err
+
+
+def test_a_job_whose_folder_another_run_holds_stays_queued(tmp_path, scene_file):
+    """Someone runs `mocapd refine X --out <the job's folder>`: the worker must not fail the
+    job (nor crash when it later finds it moved); it leaves it queued and goes on."""
+    import fcntl
+
+    cfg = _cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    a = q.submit(scene_file, {"overrides": TINY})
+    b = q.submit(scene_file, {"overrides": TINY})
+    q.out_dir(a).mkdir(parents=True)
+    with open(q.out_dir(a) / "job.lock", "a+") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        RefineWorker(cfg, q).run(once=True)
+    assert [j.id for j in q.jobs("running")] == [a.id] and not q.jobs("failed")
+    assert json.loads((q.dir / "running" / f"{a.id}.json").read_text())["attempts"] == 0
+    assert q.result(b.id)["finished"]
+    RefineWorker(cfg, q).run(once=True)  # the folder is free again: resumed and done
+    assert q.result(a.id)["finished"]

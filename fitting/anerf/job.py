@@ -315,6 +315,12 @@ def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | N
                         should_stop)
 
 
+class FolderBusy(RecordingError):
+    """Another run holds the job's folder (the job is not at fault: a worker leaves it queued)."""
+
+    folder_busy = True
+
+
 @contextlib.contextmanager
 def _folder_lock(out: Path):
     """One job at a time in a folder (two runs would overwrite each other's checkpoint)."""
@@ -325,7 +331,7 @@ def _folder_lock(out: Path):
         try:
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as e:
-            raise RecordingError(f"{out}: another refine job is running in this folder ({out / 'job.lock'})") from e
+            raise FolderBusy(f"{out}: another refine job is running in this folder ({out / 'job.lock'})") from e
         yield
     finally:
         fh.close()
