@@ -52,7 +52,15 @@ def _cfg(args):
             bad = "; ".join(f"--{'-'.join(map(str, x['loc'])).replace('_', '-')}: {x['msg']}" for x in e.errors())
             raise ConfigError(bad) from e
     qd = cfg.resolve_path(r.queue_dir) if args.config else Path(r.queue_dir)
-    return r.model_copy(update={"queue_dir": str(qd)})
+    upd = {"queue_dir": str(qd)}
+    if r.body != "open":  # a body model file, relative to the config's folder like every path in it
+        body = cfg.resolve_path(r.body) if args.config else Path(r.body).expanduser()
+        if not body.is_file() and args.target != "status":  # (status still shows the queue)
+            from mocapd.daemon.errors import ConfigError
+
+            raise ConfigError(f'refine.body: body model file not found: {body} ("open" = the shipped body)')
+        upd["body"] = str(body)
+    return r.model_copy(update=upd)
 
 
 @contextlib.contextmanager

@@ -300,3 +300,24 @@ def test_a_recording_of_one_frame_is_refined(tmp_path, toy_body, toy_body_file):
     _, channels, n, data = parse_bvh(Path(res["files"]["bvh"]).read_text())
     assert n == 1 and data.shape == (1, channels) and np.isfinite(data).all()
     assert np.load(res["files"]["amass"])["poses"].shape == (1, 72)
+
+
+def test_refine_body_resolves_against_the_config_folder(tmp_path, toy_body_file):
+    import argparse
+    import shutil
+
+    from mocapd.daemon import cli_refine
+    from mocapd.daemon.errors import ConfigError
+
+    d = tmp_path / "cfg"
+    d.mkdir()
+    shutil.copy(toy_body_file, d / "mybody.npz")
+    (d / "c.toml").write_text('[refine]\nbody = "mybody.npz"\n')
+    p = argparse.ArgumentParser()
+    cli_refine.add_arguments(p)
+    r = cli_refine._cfg(p.parse_args(["status", "-c", str(d / "c.toml")]))
+    assert r.body == str(d / "mybody.npz")
+    (d / "c.toml").write_text('[refine]\nbody = "nobody.npz"\n')
+    with pytest.raises(ConfigError, match="refine.body.*nobody.npz"):
+        cli_refine._cfg(p.parse_args(["worker", "-c", str(d / "c.toml")]))
+    cli_refine._cfg(p.parse_args(["status", "-c", str(d / "c.toml")]))  # the queue can still be looked at
