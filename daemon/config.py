@@ -373,13 +373,26 @@ class Config(Section):
     source: Annotated[str | None, Field(exclude=True)] = None
 
     def resolve_path(self, p: str | None) -> Path | None:
-        """A path from the config, relative to the config file's folder."""
+        """A path from the config, relative to the config file's folder; for the shipped
+        default (no ``--config``), relative to the working directory: its folder is inside
+        the installed package (read-only, shared), no place for recordings or a job queue,
+        and every verb run without a config must find the same ``recordings/`` and
+        ``refine-queue/``."""
         if p is None:
             return None
         q = Path(p).expanduser()
         if not q.is_absolute() and self.source:
-            q = Path(self.source).resolve().parent / q
+            q = (Path.cwd() if _is_shipped_default(self.source) else Path(self.source).resolve().parent) / q
         return q
+
+
+def _is_shipped_default(source: str) -> bool:
+    from mocapd.configs import DEFAULT_CONFIG
+
+    try:
+        return Path(source).resolve() == DEFAULT_CONFIG.resolve()
+    except OSError:
+        return False
 
 
 # --------------------------------------------------------------- line finding

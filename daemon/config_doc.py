@@ -15,7 +15,8 @@ HEADER = """\
 # mocapd default configuration. Every key is listed with its default value.
 # Generated from the schema (mocapd/daemon/config.py) by
 #   python -m mocapd.daemon.config_doc > config/default.toml
-# Relative paths resolve against this file's folder.
+# Relative paths resolve against this file's folder (for this shipped default, used when no
+# --config is given, against the working directory).
 """
 
 # The default rig: one webcam. Other examples live in config/examples/.

@@ -124,6 +124,20 @@ def test_model_path_resolves_and_must_have_a_spec(tmp_path, monkeypatch):
         assert (line, key) == (2, "model.path") and "no spec found" in msg
 
 
+def test_shipped_default_paths_resolve_against_the_working_directory(tmp_path, monkeypatch):
+    """No --config: recordings and the refine queue go where mocapd runs, not into the
+    installed package's config folder; a copy of the same file resolves against its own."""
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(None)
+    assert cfg.resolve_path(cfg.recording.dir) == tmp_path / "recordings"
+    assert cfg.resolve_path(cfg.refine.queue_dir) == tmp_path / "refine-queue"
+    copy = tmp_path / "etc" / "mocapd.toml"
+    copy.parent.mkdir()
+    copy.write_text(DEFAULT_CONFIG.read_text())
+    c2 = load_config(copy)
+    assert c2.resolve_path(c2.recording.dir) == tmp_path / "etc" / "recordings"
+
+
 def test_key_lines_dotted_and_nested():
     lines = key_lines('a = 1\n[t]\nx.y = 2\n[[arr]]\nk = 1\n[[arr]]\nk = 2\n[[arr.sub]]\nz = 0\n')
     assert lines[("a",)] == 1 and lines[("t", "x", "y")] == 3
