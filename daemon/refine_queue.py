@@ -23,7 +23,6 @@ see ``queue_dir``, e.g. on a shared file system).
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import logging
 import os
@@ -36,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from mocapd.daemon.errors import ConfigError, MocapError
+from mocapd.daemon.locks import exclusive_lock
 
 log = logging.getLogger("mocapd.refine")
 
@@ -247,18 +247,9 @@ class RefineQueue:
                 return st
         return {}
 
-    @contextlib.contextmanager
     def worker_lock(self):
         """Hold the queue's worker lock (one worker per queue); raises MocapError if taken."""
-        fh = open(self.dir / "worker.lock", "a+")  # noqa: SIM115 - closed below
-        try:
-            try:
-                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError as e:
-                raise MocapError(f"another refine worker holds {self.dir / 'worker.lock'}") from e
-            yield
-        finally:
-            fh.close()
+        return exclusive_lock(self.dir / "worker.lock", lambda p: MocapError(f"another refine worker holds {p}"))
 
 
 def _num(x, fmt: str, none: str = "-") -> str:

@@ -16,7 +16,6 @@ worker and a Ray worker write the same files.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
 import os
@@ -321,20 +320,11 @@ class FolderBusy(RecordingError):
     folder_busy = True
 
 
-@contextlib.contextmanager
 def _folder_lock(out: Path):
     """One job at a time in a folder (two runs would overwrite each other's checkpoint)."""
-    import fcntl
+    from mocapd.daemon.locks import exclusive_lock
 
-    fh = open(out / "job.lock", "a+")  # noqa: SIM115 - closed below
-    try:
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as e:
-            raise FolderBusy(f"{out}: another refine job is running in this folder ({out / 'job.lock'})") from e
-        yield
-    finally:
-        fh.close()
+    return exclusive_lock(out / "job.lock", lambda p: FolderBusy(f"{out}: another refine job is running in this folder ({p})"))
 
 
 def _run_job(input_path: Path, out: Path, cfg, device, progress, show_progress, overrides, body, stop_at,
