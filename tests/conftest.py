@@ -16,3 +16,15 @@ def pose2sim_demo():
         return fetch()
     except DatasetUnavailable as e:  # only when the registry cannot be reached
         pytest.skip(f"Pose2Sim demo not available: {e}")
+
+
+@pytest.fixture
+def torch_one_thread():
+    """Torch on one thread for the test (2 shared cores: one thread is faster than two
+    fighting); the previous setting restored."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 from mocapd.fitting.anerf.toy import make_toy_scene  # noqa: E402
 from mocapd.fitting.anerf.trainer import PRESETS, ANeRFTrainer, TrainSettings  # noqa: E402
 
-pytestmark = pytest.mark.torch
+pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
 
 def _settings(**kw) -> TrainSettings:
@@ -19,14 +19,6 @@ def _settings(**kw) -> TrainSettings:
     p.update(render_every=0, ckpt_every=10_000)
     p.update(kw)
     return TrainSettings(**p)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # 2 shared cores: one thread is faster than two fighting
-    yield
-    torch.set_num_threads(n)
 
 
 def test_gradients_reach_the_poses_once_released(tmp_path):

@@ -18,20 +18,10 @@ pytest.importorskip("torch")
 from mocapd.daemon.config import RefineConfig  # noqa: E402
 from mocapd.daemon.errors import RecordingError  # noqa: E402
 
-pytestmark = pytest.mark.torch
+pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
 TINY = {"iters": 6, "n_rays": 48, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 0,
         "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _cfg(tmp_path, **kw) -> RefineConfig:

@@ -19,20 +19,10 @@ pytest.importorskip("torch")
 from mocapd.daemon.config import RefineConfig  # noqa: E402
 from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines  # noqa: E402
 
-pytestmark = pytest.mark.torch
+pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
 TINY = {"iters": 4, "n_rays": 32, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 0,
         "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")
