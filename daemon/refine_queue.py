@@ -455,15 +455,6 @@ class RefineWorker:
         _atomic_json(job.path, d)
         return d["attempts"]
 
-    def _run_backend(self, job: Job, out: Path) -> dict:
-        import inspect
-
-        kw = {}
-        with contextlib.suppress(TypeError, ValueError):
-            if "should_stop" in inspect.signature(self.backend.run).parameters:
-                kw["should_stop"] = self.stop.is_set
-        return self.backend.run(job, out, self._progress(job), **kw)
-
     def run_one(self, job: Job) -> Job:
         out = self.queue.out_dir(job)
         try:
@@ -481,7 +472,7 @@ class RefineWorker:
         if self.backend is None:
             self.backend = make_backend(self.cfg)
         try:
-            res = self._run_backend(job, out)
+            res = self.backend.run(job, out, self._progress(job), should_stop=self.stop.is_set)
         except KeyboardInterrupt:  # Ctrl-C: not the job's fault; it resumes from its checkpoint
             self._count_attempt(job, -1)
             raise

@@ -126,7 +126,7 @@ class _Dies:
     def __init__(self):
         self.calls = 0
 
-    def run(self, job, out_dir, progress):
+    def run(self, job, out_dir, progress, should_stop=None):
         self.calls += 1
         raise SystemExit("killed")
 
@@ -347,7 +347,7 @@ def test_bad_command_line_values_are_errors_not_ignored(tmp_path, scene_file):
 
 
 class _Unfinished:
-    def run(self, job, out_dir, progress):
+    def run(self, job, out_dir, progress, should_stop=None):
         return {"finished": False, "step": 3}
 
 
