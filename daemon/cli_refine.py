@@ -36,6 +36,7 @@ def add_arguments(p) -> None:
 
 def _cfg(args):
     from mocapd.daemon.config import load_config
+    from mocapd.daemon.errors import ConfigError
 
     cfg = load_config(args.config)
     r = cfg.refine
@@ -44,23 +45,16 @@ def _cfg(args):
     if upd:  # validated as the config's own values are (--iters 0 or --max-side 4 are errors, not ignored)
         from pydantic import ValidationError
 
-        from mocapd.daemon.errors import ConfigError
-
         try:
             r = type(r).model_validate({**r.model_dump(), **upd})
         except ValidationError as e:
             bad = "; ".join(f"--{'-'.join(map(str, x['loc'])).replace('_', '-')}: {x['msg']}" for x in e.errors())
             raise ConfigError(bad) from e
-    qd = cfg.resolve_path(r.queue_dir) if args.config else Path(r.queue_dir)
-    upd = {"queue_dir": str(qd)}
-    if r.body != "open":  # a body model file, relative to the config's folder like every path in it
-        body = cfg.resolve_path(r.body) if args.config else Path(r.body).expanduser()
-        if not body.is_file() and args.target != "status":  # (status still shows the queue)
-            from mocapd.daemon.errors import ConfigError
-
-            raise ConfigError(f'refine.body: body model file not found: {body} ("open" = the shipped body)')
-        upd["body"] = str(body)
-    return r.model_copy(update=upd)
+    qd = cfg.resolve_path(r.queue_dir)  # (the shipped default's: against the working directory)
+    # refine.body is resolved against the config's folder by load_config; a job needs it to exist
+    if r.body != "open" and not Path(r.body).is_file() and args.target != "status":  # (status still shows the queue)
+        raise ConfigError(f'refine.body: body model file not found: {r.body} ("open" = the shipped body)')
+    return r.model_copy(update={"queue_dir": str(qd)})
 
 
 @contextlib.contextmanager

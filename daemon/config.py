@@ -511,16 +511,21 @@ def _resolve_model_path(cfg: Config, file: str, text: str | None) -> Config:
 
 
 def _resolve_body_path(cfg: Config, file: str, text: str | None) -> Config:
-    """``fitting.body``: a path is relative to the config file's folder, and must exist (a
-    missing body model is refused at start-up, naming the key, not when the fitter starts)."""
-    body = cfg.fitting.body
-    if body == "open":
-        return cfg
-    q = cfg.resolve_path(body) if Path(file).is_file() else Path(body).expanduser()
-    if not q.is_file():
+    """``fitting.body`` and ``refine.body``: a path is relative to the config file's folder.
+    ``fitting.body`` must exist (a missing body model is refused at start-up, naming the key,
+    not when the fitter starts); ``refine.body`` is checked when a refine job is to run
+    (``mocapd refine status`` still shows the queue of such a config)."""
+    def resolve(body: str) -> str:
+        if body == "open":
+            return body
+        return str(cfg.resolve_path(body) if Path(file).is_file() else Path(body).expanduser())
+
+    fb, rb = resolve(cfg.fitting.body), resolve(cfg.refine.body)
+    if fb != "open" and not Path(fb).is_file():
         raise _path_problem(file, text, ("fitting", "body"),
-                            f'body model file not found: {q} ("open" = the shipped body)')  # fmt: skip
-    return cfg.model_copy(update={"fitting": cfg.fitting.model_copy(update={"body": str(q)})})
+                            f'body model file not found: {fb} ("open" = the shipped body)')  # fmt: skip
+    return cfg.model_copy(update={"fitting": cfg.fitting.model_copy(update={"body": fb}),
+                                  "refine": cfg.refine.model_copy(update={"body": rb})})
 
 
 def _resolve_camera_paths(cfg: Config) -> list[CameraConfig]:
