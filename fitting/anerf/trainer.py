@@ -15,6 +15,7 @@ body's errors.
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -329,7 +330,7 @@ class ANeRFTrainer:
         return {
             "kind": "mocapd.anerf.checkpoint/1",
             "settings": asdict(self.s),
-            "scene": self._scene_key(),
+            "scene": self._scene_key,
             "step": self.step,
             "coarse": self.coarse.state_dict(),
             "fine": self.fine.state_dict() if self.fine is not None else {},
@@ -353,6 +354,7 @@ class ANeRFTrainer:
             os.fsync(fh.fileno())
         os.replace(tmp, self.ckpt_path)
 
+    @functools.cached_property
     def _scene_key(self) -> dict:
         """What a checkpoint must share with this job besides the settings: the scene's
         shapes and its realtime poses (another recording in the same folder is not resumed)."""
@@ -392,8 +394,8 @@ class ANeRFTrainer:
         shapes_ok = (tuple(getattr(st.get("rot6d"), "shape", ())) == tuple(self.rot6d.shape)
                      and tuple(getattr(st.get("trans"), "shape", ())) == tuple(self.trans.shape)
                      and tuple(getattr(st.get("codes", {}).get("weight"), "shape", ())) == tuple(self.codes.weight.shape))
-        if (key is not None and key != self._scene_key()) or not shapes_ok:
-            self._set_aside(f"made for a scene of {key or 'other shapes'}, this job's is {self._scene_key()}")
+        if (key is not None and key != self._scene_key) or not shapes_ok:
+            self._set_aside(f"made for a scene of {key or 'other shapes'}, this job's is {self._scene_key}")
             return False
         try:
             self._restore(st)
