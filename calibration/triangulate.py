@@ -38,6 +38,18 @@ def _extrinsics(cams: list[CameraModel]) -> np.ndarray:
     return np.stack([np.hstack([c.R, c.t[:, None]]) for c in cams])
 
 
+def _focal_px(cams: list[CameraModel]) -> np.ndarray:
+    """(C,) mean focal length in pixels: turns normalised residuals into pixels."""
+    return np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams])
+
+
+def _thresholds(cams: list[CameraModel], max_error_px: float | None) -> np.ndarray:
+    """(C,) outlier threshold in pixels: max_error_px, or a fraction of each image's longer side."""
+    if max_error_px is None:
+        return np.array([DEFAULT_ERROR_FRAC * max(c.size_wh) for c in cams])
+    return np.full(len(cams), float(max_error_px))
+
+
 def _dlt(Rt: np.ndarray, xn: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Weighted DLT. Rt (C,3,4), xn (C,N,2) normalised, w (C,N) ≥ 0 → (N,3) (NaN if degenerate)."""
     x = np.nan_to_num(xn[..., 0])
@@ -134,11 +146,8 @@ def triangulate(
     w = np.where(valid, w, 0.0)
     min_views = max(2, int(min_views))
     Rt = _extrinsics(cams)
-    f_px = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams])
-    if max_error_px is None:
-        thr = np.array([DEFAULT_ERROR_FRAC * max(c.size_wh) for c in cams])[:, None]
-    else:
-        thr = np.full((C, 1), float(max_error_px))
+    f_px = _focal_px(cams)
+    thr = _thresholds(cams, max_error_px)[:, None]
 
     xyz = np.full((N, 3), np.nan)
     used = np.zeros((C, N), dtype=bool)
@@ -237,15 +246,15 @@ def correct_swaps(
         for a, b in g:
             partner[pos[a]], partner[pos[b]] = pos[b], pos[a]
             group[pos[a]] = group[pos[b]] = gi
-    thr = [DEFAULT_ERROR_FRAC * max(c.size_wh) if max_error_px is None else float(max_error_px) for c in cams]
+    thr = _thresholds(cams, max_error_px)
     Rt = _extrinsics(cams)
-    f_px = np.array([0.5 * (c.K[0, 0] + c.K[1, 1]) for c in cams])
+    f_px = _focal_px(cams)
     for _ in range(C * len(groups)):
         xn = undistort_views(cams, uv[:, idx])
         w = np.where(np.isfinite(xn).all(-1) & (conf[:, idx] > min_conf), conf[:, idx], 0.0)
         # the common case first: all views agree on every point (no view can be swapped)
         err, _z = _residuals_px(Rt, f_px, _dlt(Rt, xn, w), xn)
-        if not ((w > 0) & np.isfinite(err) & (err >= np.array(thr)[:, None])).any():
+        if not ((w > 0) & np.isfinite(err) & (err >= thr[:, None])).any():
             break
         best = None
         for v in range(C):
