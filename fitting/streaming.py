@@ -31,6 +31,7 @@ static parameter); then ``mu`` is kept fixed.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -336,15 +337,12 @@ class StreamingFitter:
         right leg across views, a wrong person), their 2D keypoints in every view with them;
         None when there are none, or when so many are that the fit itself is the doubtful
         part (fewer than :data:`MIN_KEYPOINTS` would remain)."""
-        if fk is None:
-            fk = self._forward(st.theta, st.betas)
-        r = np.linalg.norm(fk.kp * st.scale + st.trans - fd.x, axis=1)
-        out = (fd.conf > 0) & (r > OUTLIER_M)
+        out = (fd.conf > 0) & (self._residuals(st, fk, fd.x) > OUTLIER_M)
         if not out.any() or np.count_nonzero((fd.conf > 0) & ~out) < MIN_KEYPOINTS:
             return None
-        conf = np.where(out, 0.0, fd.conf)
-        views = [View(v.K, v.R, v.t, v.uv, np.where(out, 0.0, v.conf), v.weight) for v in fd.views]
-        return FrameData(fd.x, conf, views, theta_prev=fd.theta_prev, shape_prior=fd.shape_prior)
+        views = [dataclasses.replace(v, conf=np.where(out, 0.0, v.conf)) for v in fd.views]
+        return FrameData(fd.x, np.where(out, 0.0, fd.conf), views, theta_prev=fd.theta_prev,
+                         shape_prior=fd.shape_prior)  # fmt: skip
 
     def _update_shape(self, st: FitState, fd: FrameData) -> None:
         """The shape posterior after this frame: mean = the frame's betas (fitted with the
@@ -371,9 +369,12 @@ class StreamingFitter:
         timings["kama"] = timings.get("kama", 0.0) + (time.perf_counter() - t) * 1e3
         return FitState(r.pose_aa, self._betas.copy(), r.scale, r.trans)
 
-    def _rms(self, st: FitState, fk, X, conf) -> float:
+    def _residuals(self, st: FitState, fk, X) -> np.ndarray:
+        """(26,) distance of the fitted body's keypoints to X (metres)."""
         if fk is None:
             fk = self._forward(st.theta, st.betas)
-        kp = fk.kp * st.scale + st.trans
+        return np.linalg.norm(fk.kp * st.scale + st.trans - X, axis=1)
+
+    def _rms(self, st: FitState, fk, X, conf) -> float:
         w = conf / conf.sum()
-        return float(np.sqrt(w @ ((kp - X) ** 2).sum(-1)))
+        return float(np.sqrt(w @ self._residuals(st, fk, X) ** 2))
