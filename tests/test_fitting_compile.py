@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,10 +16,12 @@ import pytest
 from mocapd.daemon.config import FittingConfig
 from mocapd.fitting import _fused
 from mocapd.fitting._jit import python_twin
-from mocapd.fitting.prior import sample_limited_poses
 from mocapd.fitting.streaming import StreamingFitter
 from mocapd.fitting.toy_body import make_toy_body
 from mocapd.fitting.types import Keypoints3D
+
+sys.path.insert(0, str(Path(__file__).parent))
+from motions import smooth_motion  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -28,11 +31,7 @@ def toy():
 
 def _frames(toy, T, seed=0):
     rng = np.random.default_rng(seed)
-    a, b = sample_limited_poses(2, rng, frac=0.5, twist=False)
-    w = 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, T))
-    th = a[None] * (1 - w[:, None, None]) + b[None] * w[:, None, None]
-    th[:, 0] = np.stack([np.full(T, np.pi), np.linspace(0, 0.6, T), np.zeros(T)], -1)
-    trans = np.stack([np.linspace(-0.2, 0.2, T), np.full(T, 0.9), np.full(T, 3.5)], -1)
+    th, trans = smooth_motion(T, rng)  # (the noise below goes on from the same stream)
     out = []
     for t in range(T):
         xyz = toy.keypoints(th[t], None, trans[t], 1.0)[0] + rng.normal(0, 0.01, (26, 3))

@@ -2,16 +2,21 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.config import FittingConfig
-from mocapd.fitting.prior import sample_limited_poses
 from mocapd.fitting.rotations import rotvec_to_rotmat
 from mocapd.fitting.streaming import StreamingFitter, views_for
 from mocapd.fitting.toy_body import make_toy_body
 from mocapd.fitting.types import BodyPose, Keypoints3D
+
+sys.path.insert(0, str(Path(__file__).parent))
+from motions import smooth_motion  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -21,13 +26,7 @@ def toy():
 
 def _motion(T, seed=0):
     """A smooth motion: interpolation between two limited poses, turning root."""
-    rng = np.random.default_rng(seed)
-    a, b = sample_limited_poses(2, rng, frac=0.5, twist=False)
-    w = 0.5 - 0.5 * np.cos(np.linspace(0, np.pi, T))
-    th = a[None] * (1 - w[:, None, None]) + b[None] * w[:, None, None]
-    th[:, 0] = np.stack([np.full(T, np.pi), np.linspace(0, 0.6, T), np.zeros(T)], -1)
-    trans = np.stack([np.linspace(-0.2, 0.2, T), np.full(T, 0.9), np.full(T, 3.5)], -1)
-    return th, trans
+    return smooth_motion(T, np.random.default_rng(seed))
 
 
 def _kp(toy, th, trans, t, conf=None, frame="camera:cam0", **kw):
