@@ -205,8 +205,9 @@ class PreviewServer:
         hello = {"type": "hello", "parents": SMPL_PARENTS.tolist(), "bones": [list(b) for b in HALPE_BONES],
                  "estop": self.estop_latched}
         await ws.send(json.dumps(hello))
-        if self._last_pose is not None:
-            client.offer("pose", self._pose_msg(self._last_pose))
+        last = self._last_pose
+        if last is not None and self._sendable(last):  # a page that joins late gets the newest pose, never a NaN one
+            client.offer("pose", self._pose_msg(last))
         sender = asyncio.ensure_future(self._sender(client))
         try:
             async for raw in ws:
@@ -263,8 +264,12 @@ class PreviewServer:
         if pose is not None:
             self._send_pose(pose)
 
+    @staticmethod
+    def _sendable(pose) -> bool:
+        return pose.is_finite() and bool(np.isfinite(pose.joints_m).all())
+
     def _send_pose(self, pose) -> None:
-        if not self._clients or not (pose.is_finite() and np.isfinite(pose.joints_m).all()):
+        if not self._clients or not self._sendable(pose):
             return
         self._broadcast("pose", self._pose_msg(pose))
         self.stats["poses_sent"] += 1

@@ -112,6 +112,17 @@ def test_nan_pose_is_not_sent(server):
         assert recv_type(ws, "pose")["seq"] == 2
 
 
+def test_nan_pose_is_not_sent_to_a_page_that_joins_after_it(server):
+    # a page that connects late is offered the newest pose; a NaN one must not be it
+    bad = pose(seq=1)
+    server.publish_pose(BodyPose(bad.timestamp_ns, np.full((24, 3), np.nan), bad.betas, bad.trans_m, 1.0,
+                                 bad.joints_m, bad.keypoints_m, frame=bad.frame, seq=1))
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
+        recv_type(ws, "hello")
+        server.publish_pose(pose(seq=2))
+        assert recv_type(ws, "pose")["seq"] == 2
+
+
 def _strict_json(text):
     """JSON as a browser's JSON.parse reads it: NaN / Infinity are errors."""
     def refuse(c):
