@@ -233,7 +233,11 @@ def test_left_right_swaps_are_undone_before_triangulation_and_counted():
     assert pipe.stop(3)
     n = pipe.stats()["swaps"]["cam1:legs"]
     assert n >= 5 and set(pipe.stats()["swaps"]) == {"cam1:legs"}
-    assert all((u - BASE_UV >= 1000.0).all() for u in seen)  # what correct_swaps returned
+    # a set of 3 views was triangulated as correct_swaps returned it (one per count); a set
+    # that a late camera left with 2 views (a loaded machine) has no swap check, as it must
+    full = [u for u in seen if len(u) == 3]
+    assert len(full) >= n and all((u - BASE_UV >= 1000.0).all() for u in full)
+    assert all((np.abs(u - BASE_UV) < 1000.0).all() for u in seen if len(u) < 3)
 
 
 def test_stalled_sink_does_not_slow_capture_and_counts_drops():
