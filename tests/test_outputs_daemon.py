@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from daemon_fakes import FakeRig, config, make_components  # noqa: E402
+from daemon_fakes import FakeRig, config, make_components, wait_until  # noqa: E402
 
 from mocapd.daemon.pipeline import Pipeline  # noqa: E402
 from mocapd.daemon.sinks import SinkFanout, build_sinks  # noqa: E402
@@ -17,6 +17,20 @@ from mocapd.daemon.sinks import SinkFanout, build_sinks  # noqa: E402
 CHANNEL = {"name": "pelvis_pitch", "index": 0, "joint": "pelvis", "angle": "euler_x", "unit": "us",
            "gain": 20000.0, "offset": 1500.0, "neutral": 1500.0, "min": 1000.0, "max": 2000.0,
            "max_speed": 4000.0}
+
+
+def quiet(frames: list, for_s: float = 0.1):
+    """A wait_until condition: ``frames`` did not grow for ``for_s`` seconds."""
+    seen = {"n": -1, "t": 0.0}
+
+    def check() -> bool:
+        now = time.monotonic()
+        if len(frames) != seen["n"]:
+            seen["n"], seen["t"] = len(frames), now
+            return False
+        return now - seen["t"] >= for_s
+
+    return check
 
 
 def test_pipeline_drives_a_maestro_on_loop_and_estop_stops_it():
@@ -59,20 +73,20 @@ def test_pipeline_drives_a_maestro_on_loop_and_estop_stops_it():
         assert max(frames) > 1500.0  # the fake fitter's pelvis pitch grows: the servo follows
         n = len(frames)
         pipe.estop()
-        time.sleep(0.3)
-        assert 0.0 in frames[n:]  # pulses off
+        assert wait_until(lambda: 0.0 in frames[n:], 5)  # pulses off
+        assert wait_until(quiet(frames), 5)  # the reader has what was written
         k = len(frames)
         time.sleep(0.2)
         assert len(frames) == k  # latched: nothing more on the wire
         st = pipe.stats()["sinks"]["maestro"]
         assert st["estop"] and st["state"] == "estop" and st["errors"] == 0
         pipe.clear_estop()
-        time.sleep(0.3)
-        assert len(frames) > k and all(1000.0 <= f <= 2000.0 for f in frames[k:])
+        assert wait_until(lambda: len(frames) > k + 5, 5)
+        assert all(1000.0 <= f <= 2000.0 for f in frames[k:])
         real_close = built[0].driver.close
         built[0].driver.close = lambda: None  # keep loop:// readable until the reader has the last bytes
         pipe.stop(2)
-        time.sleep(0.2)
+        assert wait_until(quiet(frames), 5)
         assert frames[-1] == 0.0  # a clean stop ends with the pulses off
         real_close()
     finally:
