@@ -39,9 +39,9 @@ def scene_file(tmp_path_factory):
 
 
 def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1_offset_ns: int = 0,
-                   bad: dict | None = None) -> Path:
-    """A small MCAP recording as the realtime path writes it: calibration, frames of
-    two cameras, realtime poses (those of ``body``)."""
+                   bad: dict | None = None, calibrated=("cam0", "cam1")) -> Path:
+    """A small MCAP recording as the realtime path writes it: calibration (of the
+    ``calibrated`` cameras), frames of two cameras, realtime poses (those of ``body``)."""
     from mocapd.drivers.frame import Frame
     from mocapd.drivers.recording import McapRecorder
     from mocapd.fitting.anerf.toy import make_toy_scene
@@ -49,7 +49,7 @@ def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1
 
     scene, _, _ = make_toy_scene(n_frames=n_frames, n_cameras=2, size_wh=(24, 24), rest=body.rest_joints())
     with McapRecorder(path) as rec:
-        rec.write_calibration({c.name: c for c in scene.cameras}, timestamp_ns=0)
+        rec.write_calibration({c.name: c for c in scene.cameras if c.name in calibrated}, timestamp_ns=0)
         for f in range(n_frames):
             ts = int(scene.timestamps_ns[f])
             for c, cam in enumerate(scene.cameras):
@@ -100,6 +100,21 @@ def test_a_camera_with_no_frame_near_any_pose_is_left_out_by_name(tmp_path, toy_
     assert [c.name for c in sc.cameras] == ["cam0"] and sc.images.shape[1] == 1 and sc.valid.all()
     assert sc.background.shape[0] == 1
     assert any("cam1" in r.getMessage() and "left out" in r.getMessage() for r in caplog.records)
+
+
+def test_a_camera_without_calibration_is_left_out_unless_asked_for(tmp_path, toy_body, caplog):
+    from mocapd.fitting.anerf.job import scene_from_recording
+
+    rec = make_recording(tmp_path / "take.mcap", toy_body, calibrated=("cam0",))
+    with caplog.at_level(logging.WARNING):
+        sc = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body)
+    assert [c.name for c in sc.cameras] == ["cam0"] and sc.images.shape[1] == 1 and sc.valid.all()
+    assert any("cam1" in r.getMessage() and "no calibration" in r.getMessage() for r in caplog.records)
+    with pytest.raises(RecordingError, match="camera cam1 has no calibration"):  # named in the job: refused
+        scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body, cameras=["cam0", "cam1"])
+    none = make_recording(tmp_path / "none.mcap", toy_body, calibrated=())
+    with pytest.raises(RecordingError, match=r"none of its cameras \(cam0, cam1\) has a calibration"):
+        scene_from_recording(none, _cfg(tmp_path), max_side=24, body=toy_body)
 
 
 def test_poses_of_a_failed_fit_are_left_out(tmp_path, toy_body):

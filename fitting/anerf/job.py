@@ -91,7 +91,12 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     for n in names:
         cm = rec.calibration.get(n)
         if cm is None:
-            raise RecordingError(f"{path}: camera {n} has no calibration{cut}")
+            if cameras:  # asked for by name: the job cannot do what was asked
+                raise RecordingError(f"{path}: camera {n} has no calibration{cut}")
+            # a camera recorded without a calibration (e.g. an extra view) cannot be
+            # rendered; the calibrated views still refine the poses
+            log.warning("%s: camera %s has no calibration in the recording: left out", path, n)
+            continue
         if frame_kind.startswith("camera:"):
             if frame_kind != f"camera:{n}":
                 continue  # poses in another camera's frame: that view cannot be used
@@ -110,6 +115,8 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
         cams.append(scale_camera(cm, 1.0, size))
         per_cam.append(n)
     if not cams:
+        if not any(rec.calibration.get(n) is not None for n in names):
+            raise RecordingError(f"{path}: none of its cameras ({', '.join(names)}) has a calibration{cut}")
         raise RecordingError(f"{path}: poses are in {frame_kind}, which no camera matches")
     C = len(cams)
     W, H = cams[0].size_wh
