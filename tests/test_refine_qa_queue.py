@@ -276,20 +276,24 @@ def test_a_stopped_worker_cancels_its_ray_task_and_the_job_resumes(tmp_path, sce
         t = threading.Thread(target=w.run)
         t.start()
         t0 = time.time()
-        while (q.read_status().get("step") or 0) < 10 and time.time() - t0 < 120 and t.is_alive():
+        ck = q.out_dir(job) / "checkpoint.pt"
+        # (a loaded machine takes a while to start Ray's worker and import torch in it)
+        while not ((q.read_status().get("step") or 0) >= 10 and ck.exists()) and time.time() - t0 < 300 \
+                and t.is_alive():
             time.sleep(0.05)
+        reached = (q.read_status().get("step") or 0) >= 10 and ck.exists()
         w.stop.set()
         t.join(timeout=30)
         assert not t.is_alive(), "the worker waited for the Ray task to end"
     finally:
         ray.shutdown()
+    assert reached, "the Ray task made no checkpoint at step 10 within 300 s"
     assert q.result(job.id) is None
     assert json.loads((q.dir / "running" / f"{job.id}.json").read_text())["attempts"] == 0
     # the rest, locally, from the checkpoint the cancelled task left: the same files as one run
     # (with its end brought forward: a run of N steps is the first N steps of a longer one)
     import torch
 
-    ck = q.out_dir(job) / "checkpoint.pt"
     st = torch.load(ck, weights_only=True)
     assert 0 < st["step"] < over["iters"]
     over_short = dict(over, iters=int(st["step"]) + 15)
