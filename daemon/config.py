@@ -110,6 +110,9 @@ class FilterConfig(Section):
     beta: float = Field(20.0, ge=0, description="One Euro speed coefficient: cutoff rises by beta Hz per m/s "
                         "(keypoints in metres; per rad/s with target = pose)")
     d_cutoff_hz: float = Field(1.0, gt=0, description="One Euro cutoff for the derivative")
+    max_jump_m: float = Field(0.3, ge=0, description="a 3D keypoint farther than max(max_jump_m, max_speed_mps x the time since it was last accepted) from where it was last accepted is held out of that frame, before the filter (a view that put one foot on the other, rays paired wrongly); 0 = off")
+    max_speed_mps: float = Field(6.0, ge=0, description="see max_jump_m: the speed allowance of the jump gate (m/s)")
+    jump_hold_frames: int = Field(3, ge=0, description="a keypoint held out this many frames in a row is accepted on the next (it really moved)")
     lost_after_s: float = Field(0.5, gt=0, description="no good pose for this long → tracking lost")
     min_tracked_keypoints: int = Field(8, ge=1, le=26, description="fewer confident keypoints counts as no pose")
 

@@ -47,7 +47,7 @@ from mocapd.daemon.config import CameraConfig, Config
 from mocapd.daemon.errors import DeviceError, MocapError
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
-from mocapd.fitting.filters import OneEuroFilter, TrackingState
+from mocapd.fitting.filters import JumpGate, OneEuroFilter, TrackingState
 from mocapd.fitting.types import HALPE_INDEX, N_KP, BodyPose, Keypoints2p5D, Keypoints3D
 
 log = logging.getLogger(__name__)
@@ -596,6 +596,9 @@ class Pipeline:
         fc = cfg.filter
         self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
+        self._jump_gate = JumpGate(fc.max_jump_m, fc.max_speed_mps, fc.jump_hold_frames) if fc.max_jump_m > 0 else None
+        self._jump_frame: str | None = None
+        self._jumps = 0  # keypoints held out by the jump gate
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
         self._calib_lock = threading.Lock()
         self._nonfinite_kp3d = 0
@@ -975,6 +978,8 @@ class Pipeline:
             if n <= 3 or n % 100 == 0:
                 log.warning("fusion: non-finite 3D keypoints dropped (%d frame(s) so far)", n)
             kp3d = None
+        if kp3d is not None and self._jump_gate is not None:
+            kp3d = self._gate_jumps(kp3d)
         if kp3d is not None and self.cfg.filter.enabled and self.cfg.filter.target == "keypoints":
             if kp3d.frame != getattr(self, "_kp_filter_frame", None):
                 self._kp_filter.reset()
@@ -1015,6 +1020,19 @@ class Pipeline:
         used = np.asarray(used, dtype=bool) if used is not None else np.ones(conf.shape, bool)
         return Keypoints3D(timestamp_ns=ts, xyz_m=xyz, conf=c3, frame="world", cameras=tuple(names),
                            uv_px=uv, uv_conf=np.where(used, conf, 0.0), seq=seq)
+
+    def _gate_jumps(self, kp3d: Keypoints3D) -> Keypoints3D:
+        """Hold out of this frame the 3D keypoints that jumped farther than a body part can
+        move (filter.max_jump_m): with their 2D keypoints, as the fit's outlier gate does."""
+        if kp3d.frame != self._jump_frame:
+            self._jump_gate.reset()
+            self._jump_frame = kp3d.frame
+        far = self._jump_gate(kp3d.xyz_m, kp3d.conf, kp3d.timestamp_ns)
+        if not far.any():
+            return kp3d
+        self._jumps += int(far.sum())
+        uv_conf = None if kp3d.uv_conf is None else np.where(far[None], 0.0, kp3d.uv_conf)
+        return dataclasses.replace(kp3d, conf=np.where(far, 0.0, kp3d.conf), uv_conf=uv_conf)
 
     def _camera_model(self, name: str, view: _View):
         cm = self.calibration.get(name)
@@ -1254,6 +1272,8 @@ class Pipeline:
             "fit_path": getattr(self.fitter, "path", None),
             # left/right label swaps undone before triangulation, per "camera:group"
             "swaps": dict(self._swaps),
+            # 3D keypoints held out of their frame by the jump gate (filter.max_jump_m)
+            "jumps": self._jumps,
         }
 
     def fps(self, stage: str = "publish") -> float:

@@ -6,6 +6,11 @@ adaptive cutoff ``min_cutoff + beta * |dx/dt|``. Time comes from the values'
 capture timestamps (integer ns), never from the wall clock, so a replay gives
 the same answer as the live run and two replays give the same bytes.
 
+:class:`JumpGate` holds out, for a frame, a 3D keypoint that moved farther since its last
+accepted position than a body part can in that time (a detector that put a foot on the
+other foot in one view, a triangulation that paired the wrong rays), before the filter
+would smear the jump over the next frames.
+
 :class:`TrackingState` turns "was there a good pose in this frame" into the
 state every sink receives with each pose: ``tracking``, ``lost`` (no good
 pose for ``lost_after_s``) and ``reacquired`` (the first good pose after a
@@ -80,6 +85,52 @@ class OneEuroFilter:
         self._seen = v.copy()
         self._t_ns = int(t_ns)
         return new_x.copy()
+
+
+class JumpGate:
+    """Per-keypoint plausibility of the motion between frames.
+
+    ``__call__(xyz (N, 3), conf (N,), t_ns) -> (N,) bool``: True where a seen keypoint
+    (conf > 0, finite) lies farther from its last accepted position than
+    ``max(max_jump_m, max_speed_mps * dt)``; those are held out of the frame (the caller
+    drops them) and the reference stays. A keypoint held out ``hold_frames`` frames in a
+    row is accepted on the next (it really is there: the reference was the wrong one), and
+    one not accepted for more than ``max_gap_s`` has no reference (after a loss or a
+    dropout anything is possible). Times are capture times, so a replay gives the same answer.
+    """
+
+    def __init__(self, max_jump_m: float = 0.3, max_speed_mps: float = 6.0, hold_frames: int = 3,
+                 max_gap_s: float = 0.25) -> None:  # fmt: skip
+        if max_jump_m <= 0 or max_speed_mps < 0 or hold_frames < 0 or max_gap_s <= 0:
+            raise ValueError("JumpGate needs max_jump_m > 0, max_speed_mps >= 0, hold_frames >= 0, max_gap_s > 0")
+        self.max_jump_m = float(max_jump_m)
+        self.max_speed_mps = float(max_speed_mps)
+        self.hold_frames = int(hold_frames)
+        self.max_gap_s = float(max_gap_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self._x: np.ndarray | None = None  # last accepted positions (NaN: none)
+        self._t: np.ndarray | None = None  # their capture times (ns)
+        self._held: np.ndarray | None = None  # frames held out in a row
+
+    def __call__(self, xyz, conf, t_ns: int) -> np.ndarray:
+        xyz = np.asarray(xyz, dtype=np.float64)
+        seen = (np.asarray(conf) > 0) & np.isfinite(xyz).all(-1)
+        if self._x is None or self._x.shape != xyz.shape:
+            self._x = np.full(xyz.shape, np.nan)
+            self._t = np.zeros(xyz.shape[0], dtype=np.int64)
+            self._held = np.zeros(xyz.shape[0], dtype=np.int64)
+        dt = (int(t_ns) - self._t) * 1e-9
+        known = np.isfinite(self._x).all(-1) & (dt > 0) & (dt <= self.max_gap_s)
+        limit = np.maximum(self.max_jump_m, self.max_speed_mps * dt)
+        dist = np.linalg.norm(np.where(seen[:, None], xyz, 0.0) - np.nan_to_num(self._x), axis=-1)
+        far = seen & known & (dist > limit) & (self._held < self.hold_frames)
+        self._held = np.where(far, self._held + 1, 0)
+        acc = seen & ~far
+        self._x[acc] = xyz[acc]
+        self._t[acc] = int(t_ns)
+        return far
 
 
 class TrackingState:
