@@ -215,6 +215,7 @@ def correct_swaps(
     min_conf: float = 0.3,
     max_error_px: float | None = None,
     ratio: float = 0.5,
+    prior: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Left/right label swaps of single views, found against the other views and undone.
 
@@ -228,6 +229,12 @@ def correct_swaps(
     ``ratio`` times as far once the view's left and right are exchanged, is exchanged.
     One (view, group) per round, the clearest first, until none qualifies. Needs three or
     more views (with two, neither can be told to be the wrong one).
+
+    ``prior`` (N, 3): where the points were a moment ago (the previous frame set's fused
+    keypoints, world frame; NaN = unknown). With three views a swapped ray can agree with
+    another view's, so the others' DLT may blame the right view; an exchange is not made
+    when the view's group as it is lies closer to the prior's projection than exchanged
+    (over the pairs whose both points the prior knows, at least two).
 
     uv (C, N, 2) pixels, conf (C, N); -> (uv, conf) with the swaps undone (copies) and
     ``swapped (C, G)`` bool.
@@ -249,6 +256,15 @@ def correct_swaps(
     thr = _thresholds(cams, max_error_px)
     Rt = _extrinsics(cams)
     f_px = _focal_px(cams)
+    known = None
+    if prior is not None:
+        Xp = np.asarray(prior, dtype=np.float64)[idx]
+        fin = np.isfinite(Xp).all(-1)
+        known = fin & fin[partner]  # the point and its partner: the exchange can be judged
+        if known.sum() < 2:
+            known = None
+        else:
+            prior_px = [np.where(fin[:, None], cam.project(np.where(fin[:, None], Xp, 0.0)), np.nan) for cam in cams]
     for _ in range(C * len(groups)):
         xn = undistort_views(cams, uv[:, idx])
         w = np.where(np.isfinite(xn).all(-1) & (conf[:, idx] > min_conf), conf[:, idx], 0.0)
@@ -274,8 +290,13 @@ def correct_swaps(
                 if m.sum() < 2:
                     continue
                 m_as, m_sw = float(e_as[m].mean()), float(e_sw[m].mean())
-                if m_as > thr[v] and m_sw < ratio * m_as and (best is None or m_as - m_sw > best[0]):
-                    best = (m_as - m_sw, v, gi)
+                if not (m_as > thr[v] and m_sw < ratio * m_as and (best is None or m_as - m_sw > best[0])):
+                    continue
+                if known is not None and (mk := m & known).sum() >= 2:
+                    pp = prior_px[v]
+                    if np.linalg.norm(pp - obs, axis=-1)[mk].mean() < np.linalg.norm(pp[partner] - obs, axis=-1)[mk].mean():
+                        continue  # as it is, the view agrees with where the body just was
+                best = (m_as - m_sw, v, gi)
         if best is None:
             break
         _, v, gi = best

@@ -60,6 +60,8 @@ _DEAD_S = 0.5  # live multi-view: a camera silent this long no longer holds fram
 # left/right pairs a 2D detector can exchange in one view, checked as groups before
 # triangulation (calibration.triangulate.correct_swaps)
 SWAP_GROUP_NAMES = ("legs", "arms", "face")
+# the previous frame set's fused keypoints help decide a swap when they are this recent
+SWAP_PRIOR_MAX_NS = 100_000_000
 SWAP_GROUPS = [[(HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for n in parts] for parts in (
     ("hip", "knee", "ankle", "big_toe", "small_toe", "heel"), ("shoulder", "elbow", "wrist"), ("eye", "ear"))]
 
@@ -78,7 +80,7 @@ class Components:
     make_grouper: Callable[..., Any] | None = None  # (names, tolerance_ms, max_wait_ms) -> FrameGrouper
     make_recorder: Callable[..., Any] | None = None  # (path, RecordingConfig) -> McapRecorder
     load_calibration: Callable[..., dict] | None = None  # (path) -> {name: CameraModel}
-    correct_swaps: Callable[..., tuple] | None = None  # (cams, uv, conf, groups) -> (uv, conf, swapped (C, G))
+    correct_swaps: Callable[..., tuple] | None = None  # (cams, uv, conf, groups, prior=) -> (uv, conf, swapped (C, G))
 
 
 def _missing(what: str, module: str, e: Exception):
@@ -599,6 +601,7 @@ class Pipeline:
         self._jump_gate = JumpGate(fc.max_jump_m, fc.max_speed_mps, fc.jump_hold_frames) if fc.max_jump_m > 0 else None
         self._jump_frame: str | None = None
         self._jumps = 0  # keypoints held out by the jump gate
+        self._swap_prior: tuple[int, np.ndarray] | None = None  # (t_ns, (26, 3) world, NaN unseen)
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
         self._calib_lock = threading.Lock()
         self._nonfinite_kp3d = 0
@@ -980,6 +983,8 @@ class Pipeline:
             kp3d = None
         if kp3d is not None and self._jump_gate is not None:
             kp3d = self._gate_jumps(kp3d)
+        if kp3d is not None and kp3d.frame == "world":  # the next set's swap check starts from it
+            self._swap_prior = (kp3d.timestamp_ns, np.where((kp3d.conf > 0)[:, None], kp3d.xyz_m, np.nan))
         if kp3d is not None and self.cfg.filter.enabled and self.cfg.filter.target == "keypoints":
             if kp3d.frame != getattr(self, "_kp_filter_frame", None):
                 self._kp_filter.reset()
@@ -1005,7 +1010,11 @@ class Pipeline:
         conf = np.stack([kps[n].conf for n in names])
         if self.comp.correct_swaps is not None and len(names) >= 3:
             # a view that took the left leg (arm, eye) for the right one, as the others see it
-            uv, conf, swapped = self.comp.correct_swaps(cams, uv, conf, SWAP_GROUPS)
+            # (and as it is not where the body just was: the previous set's fused keypoints)
+            prior = None
+            if self._swap_prior is not None and 0 < ts - self._swap_prior[0] <= SWAP_PRIOR_MAX_NS:
+                prior = self._swap_prior[1]
+            uv, conf, swapped = self.comp.correct_swaps(cams, uv, conf, SWAP_GROUPS, prior=prior)
             for c, g in zip(*np.nonzero(swapped), strict=True):
                 key = f"{names[c]}:{SWAP_GROUP_NAMES[g]}"
                 self._swaps[key] = self._swaps.get(key, 0) + 1

@@ -279,6 +279,23 @@ def test_correct_swaps_undoes_one_views_left_right_exchange():
         if n == 3:
             xyz_bad, _, _ = triangulate(cams, bad, conf)
             assert np.nanmax(np.linalg.norm(xyz_bad - X, axis=1)) > 0.03
+    # the previous frame's fused keypoints (prior) break ties the other views cannot: an
+    # exchange that makes the view disagree with where the body just was is not made
+    cams = ring_rig(3)
+    uv = _observations(cams, X, 0.7, rng)
+    bad = uv.copy()
+    for a, b in SWAP_GROUPS[0]:
+        bad[1, [a, b]] = bad[1, [b, a]]
+    conf = np.full((3, 26), 0.9)
+    _, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=X + 0.01)  # agrees: undone
+    assert sw[1, 0] and sw.sum() == 1
+    other_way = X.copy()
+    for a, b in SWAP_GROUPS[0]:
+        other_way[[a, b]] = X[[b, a]]
+    out, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=other_way)
+    assert not sw[1, 0] and np.array_equal(out[1], bad[1])  # view 1 as it is matches the prior
+    _, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=np.full((26, 3), np.nan))
+    assert sw[1, 0] and sw.sum() == 1  # a prior that knows nothing changes nothing
     # two views: neither can be told to be the wrong one; nothing is changed
     cams = ring_rig(2)
     uv = _observations(cams, X, 0.7, rng)

@@ -216,8 +216,11 @@ def test_left_right_swaps_are_undone_before_triangulation_and_counted():
     comp = make_components(rig, [FakeSink(queue_len=1000)], fitter, calibration_for(names))
     seen = []
 
-    def swaps(cams, uv, conf, groups):
+    priors = []
+
+    def swaps(cams, uv, conf, groups, prior=None):
         assert groups is SWAP_GROUPS and len(cams) == 3
+        priors.append(prior)
         sw = np.zeros((len(cams), len(groups)), bool)
         sw[1, 0] = True  # "cam1 had its legs exchanged"
         return uv + 1000.0, conf, sw
@@ -238,6 +241,8 @@ def test_left_right_swaps_are_undone_before_triangulation_and_counted():
     full = [u for u in seen if len(u) == 3]
     assert len(full) >= n and all((u - BASE_UV >= 1000.0).all() for u in full)
     assert all((np.abs(u - BASE_UV) < 1000.0).all() for u in seen if len(u) < 3)
+    # from the second set on, the previous set's fused keypoints (world frame) come along
+    assert priors[0] is None and any(p is not None and p.shape == (26, 3) for p in priors[1:])
 
 
 def test_stalled_sink_does_not_slow_capture_and_counts_drops():
