@@ -983,7 +983,8 @@ class Pipeline:
             kp3d = None
         if kp3d is not None and self._jump_gate is not None:
             kp3d = self._gate_jumps(kp3d)
-        if kp3d is not None and kp3d.frame == "world":  # the next set's swap check starts from it
+        if kp3d is not None and kp3d.frame == "world" and len(kp3d.cameras or ()) >= 2:
+            # triangulated (not one view lifted): the next set's swap check starts from it
             self._swap_prior = (kp3d.timestamp_ns, np.where((kp3d.conf > 0)[:, None], kp3d.xyz_m, np.nan))
         if kp3d is not None and self.cfg.filter.enabled and self.cfg.filter.target == "keypoints":
             if kp3d.frame != getattr(self, "_kp_filter_frame", None):
