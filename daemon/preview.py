@@ -118,8 +118,9 @@ class PreviewServer:
     def stop(self) -> None:
         self._stop.set()
         self._wake.set()
-        if self._loop and self._loop.is_running():
-            self._loop.call_soon_threadsafe(self._shutdown_event.set)
+        shutdown = getattr(self, "_shutdown_event", None)  # made by the loop once it serves
+        if shutdown is not None:
+            self._in_loop(shutdown.set)
         for t in (self._encoder, self._thread):
             if t:
                 t.join(timeout=3)
@@ -144,20 +145,33 @@ class PreviewServer:
         self._last_pose = pose
         self._poses.append(pose)
         self._wake.set()
-        loop = self._loop
-        if loop is None or self._stop.is_set():
+        if self._loop is None or self._stop.is_set():
             return
         with self._lock:
             if self._pose_scheduled:
                 return
             self._pose_scheduled = True
-        loop.call_soon_threadsafe(self._send_latest_pose)
+        if not self._in_loop(self._send_latest_pose):
+            with self._lock:
+                self._pose_scheduled = False
 
     def set_estop(self, latched: bool) -> None:
         """Tell the pages the daemon's e-stop state (e.g. after ``mocapd estop``)."""
         self.estop_latched = latched
-        if self._loop is not None:
-            self._loop.call_soon_threadsafe(self._broadcast, "estop", json.dumps({"type": "estop", "latched": latched}))
+        self._in_loop(self._broadcast, "estop", json.dumps({"type": "estop", "latched": latched}))
+
+    def _in_loop(self, fn, *args) -> bool:
+        """Hand ``fn(*args)`` to the server loop from another thread; False once the loop is
+        gone. The loop can close between any check and the call (stop() from another thread),
+        so a closed loop's RuntimeError is the answer, not a fault: nothing is listening."""
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return False
+        try:
+            loop.call_soon_threadsafe(fn, *args)
+        except RuntimeError:  # closed after the check
+            return False
+        return True
 
     # ------------------------------------------------------------ server thread
     def _run_loop(self) -> None:
@@ -316,9 +330,9 @@ class PreviewServer:
                 except Exception:  # noqa: BLE001 - one bad frame must not end the preview
                     log.exception("preview: cannot encode a frame of %s", cam)
                     continue
-                if self._loop is not None:
-                    self._loop.call_soon_threadsafe(self._broadcast, f"frame:{cam}", msg)
-                    self.stats["frames_sent"] += 1
+                if not self._in_loop(self._broadcast, f"frame:{cam}", msg):
+                    return  # the server has stopped
+                self.stats["frames_sent"] += 1
 
     def _frame_msg(self, frame, kp, pose) -> str:
         img = frame.image_bgr

@@ -123,6 +123,38 @@ def test_nan_pose_is_not_sent_to_a_page_that_joins_after_it(server):
         assert recv_type(ws, "pose")["seq"] == 2
 
 
+def test_stop_while_a_frame_is_being_encoded_and_calls_after_stop(server, monkeypatch):
+    """The server loop can close while the encoder thread is still encoding a frame (stop()
+    from the daemon's thread); handing that frame to the closed loop raised RuntimeError in
+    the encoder thread. Publishing and e-stop news after stop() are no-ops, not errors."""
+    import threading
+
+    errors = []
+    monkeypatch.setattr(threading, "excepthook", lambda a: errors.append(a.exc_value))
+    encoding = threading.Event()
+    encode = server._frame_msg
+
+    def slow_encode(frame, kp, pose):
+        encoding.set()
+        server._thread.join(timeout=10)  # until the server loop has closed
+        return encode(frame, kp, pose)
+
+    server._frame_msg = slow_encode
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
+        recv_type(ws, "hello")
+        f, _ = frame_and_kp()
+        server.publish_view(f, None)  # no person: goes out at once
+        assert encoding.wait(5)
+        server.stop()
+        server._encoder.join(timeout=10)
+    assert not server._encoder.is_alive() and not server._thread.is_alive()
+    assert errors == []
+    server.publish_pose(pose(seq=1))
+    server.set_estop(True)
+    server.publish_view(f, None)
+    assert server.stats["frames_sent"] == 0
+
+
 def _strict_json(text):
     """JSON as a browser's JSON.parse reads it: NaN / Infinity are errors."""
     def refuse(c):
