@@ -80,6 +80,7 @@ class PreviewServer:
         self.estop_latched = False
         self._clients: set[_Client] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._shutdown_event: asyncio.Event | None = None  # made by the loop once it serves
         self._thread: threading.Thread | None = None
         self._encoder: threading.Thread | None = None
         self._stop = threading.Event()
@@ -118,9 +119,8 @@ class PreviewServer:
     def stop(self) -> None:
         self._stop.set()
         self._wake.set()
-        shutdown = getattr(self, "_shutdown_event", None)  # made by the loop once it serves
-        if shutdown is not None:
-            self._in_loop(shutdown.set)
+        if self._shutdown_event is not None:
+            self._in_loop(self._shutdown_event.set)
         for t in (self._encoder, self._thread):
             if t:
                 t.join(timeout=3)
