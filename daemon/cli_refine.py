@@ -34,14 +34,18 @@ def add_arguments(p) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _cli_overrides(args) -> dict:
+    """The refine settings given on the command line (--preset/--iters/--device/--max-side)."""
+    return {k: v for k in ("preset", "iters", "device", "max_side") if (v := getattr(args, k)) is not None}
+
+
 def _cfg(args):
     from mocapd.daemon.config import load_config
     from mocapd.daemon.errors import ConfigError
 
     cfg = load_config(args.config)
     r = cfg.refine
-    upd = {k: v for k, v in (("preset", args.preset), ("iters", args.iters), ("device", args.device),
-                               ("max_side", args.max_side)) if v is not None}
+    upd = _cli_overrides(args)
     if upd:  # validated as the config's own values are (--iters 0 or --max-side 4 are errors, not ignored)
         from pydantic import ValidationError
 
@@ -99,8 +103,7 @@ def main(args) -> int:
             print("mocapd refine submit: --device is the worker's (refine.device in its config)", file=sys.stderr)
             return 2
         # --preset/--iters/--max-side travel with the job (the worker's config has the rest)
-        over = {k: v for k, v in (("preset", args.preset), ("iters", args.iters), ("max_side", args.max_side))
-                if v is not None}
+        over = _cli_overrides(args)  # (--device was refused above)
         job = RefineQueue(cfg.queue_dir).submit(args.recording, {"overrides": over} if over else None)
         print(job.id)
         return 0
