@@ -15,8 +15,10 @@ import pytest
 
 pytest.importorskip("torch")
 
-from mocapd.daemon.config import RefineConfig  # noqa: E402
 from mocapd.daemon.errors import RecordingError  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).parent))
+from refine_helpers import refine_cfg, toy_scene_file  # noqa: E402
 
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
@@ -24,18 +26,9 @@ TINY = {"iters": 6, "n_rays": 48, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "
         "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
 
 
-def _cfg(tmp_path, **kw) -> RefineConfig:
-    return RefineConfig(queue_dir=str(tmp_path / "q"), preset="cpu", device="cpu", nice=0, **kw)
-
-
 @pytest.fixture(scope="module")
 def scene_file(tmp_path_factory):
-    from mocapd.fitting.anerf.toy import make_toy_scene
-
-    scene, _, _ = make_toy_scene(n_frames=3, n_cameras=2, size_wh=(20, 20))
-    p = tmp_path_factory.mktemp("scene") / "toy.npz"
-    scene.save(p)
-    return p
+    return toy_scene_file(tmp_path_factory.mktemp("scene"), n_frames=3, n_cameras=2, size_wh=(20, 20))
 
 
 def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1_offset_ns: int = 0,
@@ -85,7 +78,7 @@ def test_truncated_recording_says_it_is_truncated(tmp_path, toy_body):
     b = rec.read_bytes()
     cut.write_bytes(b[: len(b) // 2])
     with pytest.raises(RecordingError) as e:
-        run_job(cut, tmp_path / "out", _cfg(tmp_path), overrides=TINY, body=toy_body, show_progress=False)
+        run_job(cut, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=toy_body, show_progress=False)
     msg = str(e.value)
     assert str(cut) in msg and "truncated" in msg.replace(str(cut), "")  # (the test's folder is named so)
 
@@ -96,7 +89,7 @@ def test_a_camera_with_no_frame_near_any_pose_is_left_out_by_name(tmp_path, toy_
 
     rec = make_recording(tmp_path / "take.mcap", toy_body, cam1_offset_ns=1_000_000_000)
     with caplog.at_level(logging.WARNING):
-        sc = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body)
+        sc = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body)
     assert [c.name for c in sc.cameras] == ["cam0"] and sc.images.shape[1] == 1 and sc.valid.all()
     assert sc.background.shape[0] == 1
     assert any("cam1" in r.getMessage() and "left out" in r.getMessage() for r in caplog.records)
@@ -107,14 +100,14 @@ def test_a_camera_without_calibration_is_left_out_unless_asked_for(tmp_path, toy
 
     rec = make_recording(tmp_path / "take.mcap", toy_body, calibrated=("cam0",))
     with caplog.at_level(logging.WARNING):
-        sc = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body)
+        sc = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body)
     assert [c.name for c in sc.cameras] == ["cam0"] and sc.images.shape[1] == 1 and sc.valid.all()
     assert any("cam1" in r.getMessage() and "no calibration" in r.getMessage() for r in caplog.records)
     with pytest.raises(RecordingError, match="camera cam1 has no calibration"):  # named in the job: refused
-        scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body, cameras=["cam0", "cam1"])
+        scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body, cameras=["cam0", "cam1"])
     none = make_recording(tmp_path / "none.mcap", toy_body, calibrated=())
     with pytest.raises(RecordingError, match=r"none of its cameras \(cam0, cam1\) has a calibration"):
-        scene_from_recording(none, _cfg(tmp_path), max_side=24, body=toy_body)
+        scene_from_recording(none, refine_cfg(tmp_path), max_side=24, body=toy_body)
 
 
 def test_poses_of_a_failed_fit_are_left_out(tmp_path, toy_body):
@@ -125,12 +118,12 @@ def test_poses_of_a_failed_fit_are_left_out(tmp_path, toy_body):
     nan = float("nan")
     rec = make_recording(tmp_path / "take.mcap", toy_body, n_frames=4,
                          bad={1: {"scale": nan}, 2: {"trans_m": np.full(3, nan)}})
-    sc = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body)
+    sc = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body)
     assert sc.meta["seqs"] == [0, 3] and np.isfinite(sc.scale).all() and np.isfinite(sc.trans).all()
     allbad = make_recording(tmp_path / "bad.mcap", toy_body, n_frames=2,
                             bad={0: {"scale": nan}, 1: {"scale": nan}})
     with pytest.raises(RecordingError, match="none of its 2 poses"):
-        scene_from_recording(allbad, _cfg(tmp_path), max_side=24, body=toy_body)
+        scene_from_recording(allbad, refine_cfg(tmp_path), max_side=24, body=toy_body)
 
 
 def test_unwritable_output_folder_is_named(tmp_path, scene_file):
@@ -140,7 +133,7 @@ def test_unwritable_output_folder_is_named(tmp_path, scene_file):
     blocker.write_text("not a folder")
     out = blocker / "out"
     with pytest.raises(RecordingError) as e:
-        run_job(scene_file, out, _cfg(tmp_path), overrides=TINY, show_progress=False)
+        run_job(scene_file, out, refine_cfg(tmp_path), overrides=TINY, show_progress=False)
     assert str(out) in str(e.value) and "output folder" in str(e.value).replace(str(out), "")
 
 
@@ -158,7 +151,7 @@ def test_cli_unwritable_output_folder_is_an_error_not_a_traceback(tmp_path, scen
 def test_corrupt_checkpoint_is_reported_and_the_job_restarts_afresh(tmp_path, scene_file, damage, caplog):
     from mocapd.fitting.anerf.job import run_job
 
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     ref = run_job(scene_file, tmp_path / "ref", cfg, overrides=TINY, show_progress=False)
     out = tmp_path / "job"
     assert run_job(scene_file, out, cfg, overrides=TINY, show_progress=False, stop_at=4)["finished"] is False
@@ -183,7 +176,7 @@ def test_checkpoint_of_another_input_restarts_afresh(tmp_path, scene_file, caplo
     scene, _, _ = make_toy_scene(n_frames=2, n_cameras=2, size_wh=(20, 20), seed=3)
     other = tmp_path / "other.npz"
     scene.save(other)
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     out = tmp_path / "job"
     run_job(other, out, cfg, overrides=TINY, show_progress=False)
     with caplog.at_level(logging.WARNING):
@@ -198,14 +191,14 @@ def test_the_configured_body_model_is_used(tmp_path, toy_body, toy_body_file):
     from mocapd.fitting.anerf.job import REFINED_TOPIC, run_job
 
     rec = make_recording(tmp_path / "take.mcap", toy_body)
-    res = run_job(rec, tmp_path / "out", _cfg(tmp_path, body=str(toy_body_file)), overrides=TINY,
+    res = run_job(rec, tmp_path / "out", refine_cfg(tmp_path, body=str(toy_body_file)), overrides=TINY,
                   show_progress=False)
     out = read_recording(res["files"]["mcap"])
     for p in out.poses[REFINED_TOPIC]:
         J = toy_body.joints(p.pose_aa.reshape(72), p.betas, p.trans_m[None], p.scale)[0]
         np.testing.assert_allclose(p.joints_m, J, atol=1e-5)
     with pytest.raises(Exception, match="no_such_body"):
-        run_job(rec, tmp_path / "out2", _cfg(tmp_path, body=str(tmp_path / "no_such_body.npz")), overrides=TINY,
+        run_job(rec, tmp_path / "out2", refine_cfg(tmp_path, body=str(tmp_path / "no_such_body.npz")), overrides=TINY,
                 show_progress=False)
 
 
@@ -231,7 +224,7 @@ def test_outputs_open_in_replay_numpy_and_a_bvh_parser(tmp_path, toy_body, toy_b
     from mocapd.fitting.anerf.job import run_job
 
     rec = make_recording(tmp_path / "take.mcap", toy_body, n_frames=3)
-    res = run_job(rec, tmp_path / "out", _cfg(tmp_path, body=str(toy_body_file)), overrides=TINY,
+    res = run_job(rec, tmp_path / "out", refine_cfg(tmp_path, body=str(toy_body_file)), overrides=TINY,
                   show_progress=False)
     names, channels, n, data = parse_bvh(Path(res["files"]["bvh"]).read_text())
     assert n == 3 and data.shape == (3, channels) and np.isfinite(data).all() and len(names) == 24
@@ -252,11 +245,11 @@ def test_only_the_frames_the_poses_use_are_decoded(tmp_path, toy_body, monkeypat
     from mocapd.fitting.anerf.job import scene_from_recording
 
     rec = make_recording(tmp_path / "long.mcap", toy_body, n_frames=12)
-    full = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body)
+    full = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body)
     calls = []
     real = recording.decode_image
     monkeypatch.setattr(recording, "decode_image", lambda *a, **k: calls.append(1) or real(*a, **k))
-    sc = scene_from_recording(rec, _cfg(tmp_path), max_side=24, body=toy_body, max_frames=2)
+    sc = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body, max_frames=2)
     assert len(calls) <= 2 * 2 + 2, len(calls)
     assert np.array_equal(sc.images, full.images[:2]) and np.array_equal(sc.masks, full.masks[:2])
 
@@ -272,9 +265,9 @@ def test_two_runs_in_one_output_folder_are_refused(tmp_path, scene_file):
     with open(out / "job.lock", "a+") as fh:  # the first run holds the folder
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         with pytest.raises(RecordingError, match="another refine job is running"):
-            run_job(scene_file, out, _cfg(tmp_path), overrides=TINY, show_progress=False)
+            run_job(scene_file, out, refine_cfg(tmp_path), overrides=TINY, show_progress=False)
     assert not (out / "checkpoint.pt").exists()
-    assert run_job(scene_file, out, _cfg(tmp_path), overrides=TINY, show_progress=False)["finished"]
+    assert run_job(scene_file, out, refine_cfg(tmp_path), overrides=TINY, show_progress=False)["finished"]
 
 
 @pytest.mark.parametrize("case", ["missing", "not_mcap", "empty", "no_poses"])
@@ -289,7 +282,7 @@ def test_a_bad_recording_is_named_with_what_is_wrong(tmp_path, toy_body, case):
     elif case == "no_poses":
         make_recording(path, toy_body, poses=False)
     with pytest.raises(RecordingError) as e:
-        run_job(path, tmp_path / "out", _cfg(tmp_path), overrides=TINY, body=toy_body, show_progress=False)
+        run_job(path, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=toy_body, show_progress=False)
     what = {"missing": "No such file", "not_mcap": "not an MCAP file", "empty": "not an MCAP file",
             "no_poses": "no poses on /pose"}[case]
     assert str(path) in str(e.value) and what in str(e.value)
@@ -299,7 +292,7 @@ def test_a_recording_of_one_frame_is_refined(tmp_path, toy_body, toy_body_file):
     from mocapd.fitting.anerf.job import run_job
 
     rec = make_recording(tmp_path / "one.mcap", toy_body, n_frames=1)
-    res = run_job(rec, tmp_path / "out", _cfg(tmp_path, body=str(toy_body_file)), overrides=TINY,
+    res = run_job(rec, tmp_path / "out", refine_cfg(tmp_path, body=str(toy_body_file)), overrides=TINY,
                   show_progress=False)
     assert res["finished"] and res["frames"] == 1
     _, channels, n, data = parse_bvh(Path(res["files"]["bvh"]).read_text())

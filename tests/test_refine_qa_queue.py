@@ -19,6 +19,9 @@ pytest.importorskip("torch")
 from mocapd.daemon.config import RefineConfig  # noqa: E402
 from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).parent))
+from refine_helpers import refine_cfg, toy_scene_file  # noqa: E402
+
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
 TINY = {"iters": 4, "n_rays": 32, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 0,
@@ -27,16 +30,7 @@ TINY = {"iters": 4, "n_rays": 32, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "
 
 @pytest.fixture(scope="module")
 def scene_file(tmp_path_factory):
-    from mocapd.fitting.anerf.toy import make_toy_scene
-
-    scene, _, _ = make_toy_scene(n_frames=2, n_cameras=1, size_wh=(16, 16))
-    p = tmp_path_factory.mktemp("scene") / "toy.npz"
-    scene.save(p)
-    return p
-
-
-def _cfg(tmp_path, **kw) -> RefineConfig:
-    return RefineConfig(queue_dir=str(tmp_path / "q"), preset="cpu", device="cpu", nice=0, **kw)
+    return toy_scene_file(tmp_path_factory.mktemp("scene"), n_frames=2, n_cameras=1, size_wh=(16, 16))
 
 
 def _old(p: Path, age_s: float = 3600) -> Path:
@@ -46,7 +40,7 @@ def _old(p: Path, age_s: float = 3600) -> Path:
 
 
 def test_damaged_job_files_are_reported_kept_and_do_not_stop_the_queue(tmp_path, scene_file):
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     good = q.submit(scene_file, {"overrides": TINY})
     bad = {
@@ -134,7 +128,7 @@ class _Dies:
 def test_a_job_that_keeps_killing_the_worker_is_failed_not_resumed_forever(tmp_path, scene_file):
     from mocapd.daemon import refine_queue as rq
 
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     job = q.submit(scene_file, {"overrides": TINY})
     nxt = q.submit(scene_file, {"overrides": TINY})
@@ -153,7 +147,7 @@ def test_a_job_that_keeps_killing_the_worker_is_failed_not_resumed_forever(tmp_p
 
 
 def test_output_folder_the_worker_cannot_write_fails_that_job_only(tmp_path, scene_file):
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     a = q.submit(scene_file, {"overrides": TINY})
     b = q.submit(scene_file, {"overrides": TINY})
@@ -176,7 +170,7 @@ def _toml(tmp_path, cfg) -> Path:
 
 
 def test_two_workers_on_one_queue_never_share_a_job(tmp_path, scene_file):
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     job = q.submit(scene_file, {"overrides": TINY})
     cmd = [sys.executable, "-m", "mocapd.daemon.cli", "refine", "worker", "-c", str(_toml(tmp_path, cfg))]
@@ -216,7 +210,7 @@ def test_submit_names_an_input_that_cannot_be_a_job(tmp_path, scene_file):
 
 
 def test_status_lists_why_a_job_failed(tmp_path, scene_file):
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     job = q.submit(scene_file, {"overrides": TINY})
     q.fail(q.claim(), "RecordingError: take.mcap: no poses on /pose to refine")
@@ -234,7 +228,7 @@ def test_sigterm_stops_the_worker_at_the_next_step_and_the_job_resumes_identical
     from mocapd.fitting.anerf.job import run_job
 
     over = dict(TINY, iters=100, ckpt_every=1000)
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     job = q.submit(scene_file, {"overrides": over})
     p = subprocess.Popen([sys.executable, "-m", "mocapd.daemon.cli", "refine", "worker", "-c",
@@ -268,7 +262,7 @@ def test_a_stopped_worker_cancels_its_ray_task_and_the_job_resumes(tmp_path, sce
     from mocapd.fitting.anerf.job import run_job
 
     over = dict(TINY, iters=3000, ckpt_every=5)
-    cfg = _cfg(tmp_path, backend="ray")
+    cfg = refine_cfg(tmp_path, backend="ray")
     q = RefineQueue(cfg.queue_dir)
     job = q.submit(scene_file, {"overrides": over})
     try:
@@ -311,7 +305,7 @@ def test_a_stopped_worker_cancels_its_ray_task_and_the_job_resumes(tmp_path, sce
 
 def test_submit_options_travel_with_the_job(tmp_path, scene_file):
     """`mocapd refine submit X --iters N` must refine with N iterations, not the worker's default."""
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     toml = tmp_path / "q.toml"
     toml.write_text(f'[refine]\nqueue_dir = "{cfg.queue_dir}"\n')
     base = [sys.executable, "-m", "mocapd.daemon.cli", "refine", "submit", str(scene_file), "-c", str(toml)]
@@ -339,7 +333,7 @@ def test_a_busy_metrics_port_is_a_named_config_error(tmp_path):
         s.listen()
         port = s.getsockname()[1]
         with pytest.raises(ConfigError, match=f"refine.metrics_port = {port}"):
-            RefineWorker(_cfg(tmp_path, metrics_port=port)).run(once=True)
+            RefineWorker(refine_cfg(tmp_path, metrics_port=port)).run(once=True)
 
 
 def test_bad_command_line_values_are_errors_not_ignored(tmp_path, scene_file):
@@ -356,7 +350,7 @@ class _Unfinished:
 
 
 def test_a_job_that_ends_unfinished_unasked_is_failed_not_left_running(tmp_path, scene_file):
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     job = q.submit(scene_file, {"overrides": TINY})
     RefineWorker(cfg, q, backend=_Unfinished()).run(once=True)
@@ -367,7 +361,7 @@ def test_a_job_that_ends_unfinished_unasked_is_failed_not_left_running(tmp_path,
 def test_a_write_killed_before_its_rename_loses_nothing_and_is_cleaned_up(tmp_path, scene_file):
     """Kill during a queue write: the job file is whole (atomic rename), the worker runs it,
     and the left-over temporary is removed once old."""
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     job = q.submit(scene_file, {"overrides": TINY})
     whole = job.path.read_text()
@@ -390,7 +384,7 @@ def test_a_ray_job_that_fails_records_the_jobs_own_error(tmp_path):
 
     bad = tmp_path / "notascene.npz"
     np.savez(bad, a=np.zeros(3))
-    cfg = _cfg(tmp_path, backend="ray")
+    cfg = refine_cfg(tmp_path, backend="ray")
     q = RefineQueue(cfg.queue_dir)
     job = q.submit(bad)
     try:
@@ -407,7 +401,7 @@ def test_a_job_whose_folder_another_run_holds_stays_queued(tmp_path, scene_file)
     job (nor crash when it later finds it moved); it leaves it queued and goes on."""
     import fcntl
 
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     a = q.submit(scene_file, {"overrides": TINY})
     b = q.submit(scene_file, {"overrides": TINY})

@@ -19,6 +19,9 @@ from mocapd.daemon.config import RefineConfig  # noqa: E402
 from mocapd.daemon.errors import MocapError  # noqa: E402
 from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).parent))
+from refine_helpers import refine_cfg, toy_scene_file  # noqa: E402
+
 pytestmark = pytest.mark.torch
 
 # a few very small steps: these tests are about the plumbing, not the fit
@@ -28,16 +31,7 @@ TINY = {"iters": 6, "n_rays": 48, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "
 
 @pytest.fixture(scope="module")
 def scene_file(tmp_path_factory):
-    from mocapd.fitting.anerf.toy import make_toy_scene
-
-    scene, _, _ = make_toy_scene(n_frames=4, n_cameras=2, size_wh=(20, 20))
-    p = tmp_path_factory.mktemp("scene") / "toy.npz"
-    scene.save(p)
-    return p
-
-
-def _cfg(tmp_path, **kw) -> RefineConfig:
-    return RefineConfig(queue_dir=str(tmp_path / "q"), preset="cpu", device="cpu", nice=0, **kw)
+    return toy_scene_file(tmp_path_factory.mktemp("scene"), n_frames=4, n_cameras=2, size_wh=(20, 20))
 
 
 def _submit(q: RefineQueue, scene_file: Path):
@@ -62,7 +56,7 @@ def test_queue_survives_restarts_and_claims_atomically(tmp_path, scene_file):
 
 
 def test_worker_runs_jobs_and_reports_status(tmp_path, scene_file):
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     job = _submit(q, scene_file)
     n = RefineWorker(cfg, q).run(once=True)
@@ -86,9 +80,9 @@ def test_interrupted_job_is_resumed_with_identical_results(tmp_path, scene_file)
     from mocapd.fitting.anerf.job import run_job
 
     # reference: uninterrupted
-    ref = run_job(scene_file, tmp_path / "ref", _cfg(tmp_path), overrides=TINY, show_progress=False)
+    ref = run_job(scene_file, tmp_path / "ref", refine_cfg(tmp_path), overrides=TINY, show_progress=False)
     # a worker died after 2 steps: its job is in running/ with a checkpoint
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     job = _submit(q, scene_file)
     job = q.claim()
@@ -148,11 +142,11 @@ def test_ray_backend_writes_the_same_files(tmp_path, scene_file):
     ray = pytest.importorskip("ray")
     from mocapd.daemon.refine_queue import LocalBackend, RayBackend
 
-    cfg = _cfg(tmp_path)
+    cfg = refine_cfg(tmp_path)
     q = RefineQueue(cfg.queue_dir)
     j1 = _submit(q, scene_file)
     RefineWorker(cfg, q, backend=LocalBackend(cfg)).run(once=True)
-    cfg2 = _cfg(tmp_path / "r", backend="ray")
+    cfg2 = refine_cfg(tmp_path / "r", backend="ray")
     q2 = RefineQueue(cfg2.queue_dir)
     j2 = _submit(q2, scene_file)
     try:
@@ -194,7 +188,7 @@ def test_recording_job_writes_a_refined_copy(tmp_path):
             aa, tr = scene.pose_aa[f], scene.trans[f]
             rec.write_pose(BodyPose(ts, aa, betas, tr, scales[f], body.joints(aa.reshape(72), betas, tr[None], scales[f])[0],
                                     body.keypoints(aa.reshape(72), betas, tr[None], scales[f])[0], seq=f))
-    cfg = _cfg(tmp_path, body="open")
+    cfg = refine_cfg(tmp_path, body="open")
     res = run_job(path, tmp_path / "out", cfg, overrides=TINY, body=body, show_progress=False)
     out = read_recording(res["files"]["mcap"])
     assert {n: len(v) for n, v in out.frames.items()} == {"cam0": 3, "cam1": 3}
@@ -211,7 +205,7 @@ def test_refine_metrics_reflect_the_queue(tmp_path, scene_file):
 
     from mocapd.daemon.refine_queue import RefineMetrics
 
-    cfg = _cfg(tmp_path, metrics_port=0)
+    cfg = refine_cfg(tmp_path, metrics_port=0)
     q = RefineQueue(cfg.queue_dir)
     _submit(q, scene_file)
     w = RefineWorker(cfg, q)
