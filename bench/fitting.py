@@ -294,24 +294,23 @@ def run_streaming(body, n_seq: int, T: int, seed: int, iters: int):
             rows.append(
                 (f"motion, {noise} mm", name, m, np.percentile(tms, 50), np.percentile(tms, 99))
             )
-        # offline `mocapd fit`: two passes, one shape for the whole sequence
+        # offline `mocapd fit`: one shape for the whole sequence, then the two-sided smoother
+        # (forward, backward, sweep) or, --no-smooth, the causal pass; the same noisy frames
         from mocapd.fitting.cli_fit import fit_sequence
 
-        ms, tms = [], []
-        for th, be, tr in seqs:
-            kp_gt = body.keypoints(th.reshape(T, 72), be, tr)
-            kp, conf = add_noise(kp_gt, noise, 0.0, rng)
-            out, t = timed(
-                fit_sequence, {"kp3d": kp, "conf": conf}, body, FittingConfig(iters=iters)
-            )
-            tms.append(t / T)
-            for i in range(5, T):
-                st = FitState(out["poses"][i].reshape(24, 3), out["betas"], out["scale"][i],
-                              out["trans"][i])  # fmt: skip
-                ms.append(metrics(body, (th[i], be[i], tr[i]), st, with_vertices=False))
-        m = {k: np.mean([x[k] for x in ms]) * (1 if k == "ang" else 1000) for k in ms[0]}
-        rows.append((f"motion, {noise} mm", "mocapd fit (2 passes)", m, np.percentile(tms, 50),
-                     np.percentile(tms, 99)))  # fmt: skip
+        noisy = [add_noise(body.keypoints(th.reshape(T, 72), be, tr), noise, 0.0, rng) for th, be, tr in seqs]
+        for name, smooth in (("mocapd fit", True), ("mocapd fit --no-smooth", False)):
+            ms, tms = [], []
+            for (th, be, tr), (kp, conf) in zip(seqs, noisy, strict=True):
+                out, t = timed(fit_sequence, {"kp3d": kp, "conf": conf}, body,
+                               FittingConfig(iters=iters), smooth=smooth)  # fmt: skip
+                tms.append(t / T)
+                for i in range(5, T):
+                    st = FitState(out["poses"][i].reshape(24, 3), out["betas"], out["scale"][i],
+                                  out["trans"][i])  # fmt: skip
+                    ms.append(metrics(body, (th[i], be[i], tr[i]), st, with_vertices=False))
+            m = {k: np.mean([x[k] for x in ms]) * (1 if k == "ang" else 1000) for k in ms[0]}
+            rows.append((f"motion, {noise} mm", name, m, np.percentile(tms, 50), np.percentile(tms, 99)))
     # gross 3D outliers (a triangulation that mixed up the legs across views): 3 % of the
     # keypoints moved 0.5-1.0 m, on top of 20 mm noise; the outlier gate on and off
     import mocapd.fitting.streaming as sm
@@ -477,7 +476,7 @@ def report_targets(by: dict, iters: int, stream: bool, sweep=None) -> None:
     ]
     if stream:
         kp += [("one person motion, stream", by[("motion, 0 mm", f"stream LM{iters}")]),
-               ("one person motion, mocapd fit", by[("motion, 0 mm", "mocapd fit (2 passes)")])]  # fmt: skip
+               ("one person motion, mocapd fit", by[("motion, 0 mm", "mocapd fit")])]  # fmt: skip
     for label, r in kp:
         print(f"  exact keypoints <= 2 mm (KP), {label} {r[1]}: {r[2]['kp']:.2f} mm -> "
               f"{_yes(r[2]['kp'] <= 2.0)}")  # fmt: skip

@@ -7,8 +7,9 @@ the 2D points are taken as undistorted). OUT (npz): ``poses (T, 72)``,
 prior counted once),
 ``trans (T, 3)``, ``scale (T,)``, ``kp3d_fit (T, 26, 3)``, ``tracking (T,)``.
 
-Frames are fitted in order with the streaming fitter (KAMA on the first frame,
-then warm-started refinement). NaN or inf anywhere in the input is refused,
+Frames are fitted with the streaming fitter (KAMA on the first frame, then warm-started
+refinement), forward and backward, then once more with each frame pulled towards its
+neighbours (:func:`fit_sequence`; ``--no-smooth``: the forward, causal pass only). NaN or inf anywhere in the input is refused,
 naming the array and the first bad frame; a frame with a missing keypoint must
 say so with ``conf = 0`` (and any finite position).
 """
@@ -23,6 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from mocapd.daemon.errors import MocapError
+from mocapd.fitting.refine import FitState
+from mocapd.fitting.rotations import quat_to_rotvec, rotvec_to_quat
 from mocapd.fitting.streaming import MIN_KEYPOINTS
 
 log = logging.getLogger(__name__)
@@ -35,6 +38,8 @@ def add_arguments(p) -> None:
     p.add_argument("--iters", type=int, default=None, help="refinement iterations per frame")
     p.add_argument("--solver", choices=("lm", "adam"), default=None, help="refinement solver")
     p.add_argument("--no-shape", action="store_true", help="keep betas at zero")
+    p.add_argument("--no-smooth", action="store_true",
+                   help="the causal (live) fit only: no backward pass and two-sided sweep")
     p.add_argument("--config", default=None, help="daemon config TOML whose [fitting] to use")
 
 
@@ -81,24 +86,67 @@ def load_input(path) -> dict:
     return out
 
 
-def fit_sequence(data: dict, body, cfg) -> dict:
+def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
     """Fit every frame of ``data`` (as :func:`load_input` returns) -> OUT arrays.
 
-    With ``cfg.fit_shape`` the sequence is fitted twice: first with the shape free, the
-    whole sequence one shape window (StreamingFitter's shape posterior: every frame's data
-    accumulate, the shape prior counts once), then with that shape fixed, so every frame of
-    OUT shares the one ``betas``."""
+    With ``cfg.fit_shape`` the shape comes first: the whole sequence is one shape window
+    (StreamingFitter's shape posterior: every frame's data accumulate, the shape prior counts
+    once), and every frame of OUT shares that one ``betas``.
+
+    ``smooth``: the poses are the whole sequence's fit, not the causal one the daemon makes.
+    The streaming fitter minimises, frame by frame, the data terms plus
+    ``w_temporal |theta_t - theta_{t-1}|^2`` with the past fixed, so on a moving person it
+    lags behind the keypoints. Offline the same energy is minimised over the sequence, each
+    frame with both of its neighbours: a forward and a backward streaming pass (lagging in
+    opposite directions) are averaged, then one Gauss-Seidel sweep refits every frame with
+    the pull ``2 w_temporal |theta_t - m_t|^2`` towards its neighbours' midpoint ``m_t``
+    (the two pulls of the energy in one; at the ends the one neighbour's pull plus a
+    proximal pull to the frame's current estimate). A frame with too few keypoints gets its
+    neighbours' midpoint: gaps are bridged, not held. Off (or KAMA only, ``w_temporal = 0``,
+    fewer than two frames seen): the causal streaming pass alone."""
     betas = None
     if cfg.fit_shape:
         betas = _run(data, body, cfg, None)["betas"]
         cfg = cfg.model_copy(update={"fit_shape": False})
+    T = data["kp3d"].shape[0]
     out = _run(data, body, cfg, betas)
+    seen = np.flatnonzero(out["tracking"] != "lost")
+    if smooth and seen.size >= 2 and cfg.iters > 0 and cfg.w_temporal > 0:
+        back = _run(data, body, cfg, betas, order=range(T - 1, -1, -1))
+        # before the first seen frame the forward pass has nothing to hold but the rest pose,
+        # after the last one the backward pass: there the other pass's hold is the estimate
+        est = [_state(back, t) if t < seen[0] else _state(out, t) if t > seen[-1]
+               else _mean_state(_state(out, t), _state(back, t)) for t in range(T)]  # fmt: skip
+
+        def target(t: int) -> FitState:
+            # est[t - 1] is already this sweep's refit (Gauss-Seidel)
+            a, b = (est[t - 1], est[t + 1]) if 0 < t < T - 1 else (est[t], est[1 if t == 0 else T - 2])
+            return _mean_state(a, b)
+
+        cfg2 = cfg.model_copy(update={"w_temporal": 2.0 * cfg.w_temporal})
+        out = _run(data, body, cfg2, betas, target=target, done=est)
     out.pop("shapes")
     out["betas"] = np.zeros(10) if betas is None else np.asarray(betas, dtype=np.float64)
     return out
 
 
-def _run(data: dict, body, cfg, betas) -> dict:
+def _state(out: dict, t: int) -> FitState:
+    """Frame t of a pass (its shape: the fitter's own, set in :func:`_run`)."""
+    return FitState(out["poses"][t].reshape(24, 3), np.zeros(0), float(out["scale"][t]), out["trans"][t])
+
+
+def _mean_state(a: FitState, b: FitState) -> FitState:
+    """The midpoint of two fits: each joint's rotation halfway between (normalised quaternion
+    mean, hemispheres aligned), scale and translation averaged (the shape is a's)."""
+    qa, qb = rotvec_to_quat(a.theta), rotvec_to_quat(b.theta)
+    q = qa + np.where((qa * qb).sum(-1, keepdims=True) < 0, -qb, qb)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return FitState(quat_to_rotvec(q), a.betas, 0.5 * (a.scale + b.scale), 0.5 * (a.trans + b.trans))
+
+
+def _run(data: dict, body, cfg, betas, order=None, target=None, done=None) -> dict:
+    """One streaming pass over the frames in ``order`` (default: forward). ``target(t)``: a
+    prior for frame t (:meth:`StreamingFitter.fit`), with ``done[t]`` set to its fit."""
     from mocapd.calibration.camera import CameraModel
     from mocapd.fitting.streaming import StreamingFitter
     from mocapd.fitting.types import Keypoints3D
@@ -116,21 +164,27 @@ def _run(data: dict, body, cfg, betas) -> dict:
     scale = np.zeros(T)
     kpf = np.zeros((T, 26, 3))
     shapes = np.zeros((T, 10))
-    tracking = []
-    for t in range(T):
+    tracking = [""] * T
+    for t in range(T) if order is None else order:
         extra = {}
         if cams:
             extra = dict(cameras=("cam",), uv_px=data["kp2d"][t][None], uv_conf=conf[t][None])
         k3 = Keypoints3D(
             timestamp_ns=t, xyz_m=kp[t], conf=conf[t], frame="camera:cam", seq=t, **extra
         )
-        p = fitter.fit(k3, cams)
+        prior = None
+        if target is not None:
+            prior = target(t)
+            prior = FitState(prior.theta, fitter.betas, prior.scale, prior.trans)
+        p = fitter.fit(k3, cams, prior=prior)
         poses[t] = p.pose_aa.ravel()
         trans[t] = p.trans_m
         scale[t] = p.scale
         kpf[t] = p.keypoints_m
         shapes[t] = p.betas
-        tracking.append(p.tracking)
+        tracking[t] = p.tracking
+        if done is not None:
+            done[t] = FitState(p.pose_aa, fitter.betas, p.scale, p.trans_m)
     return {"poses": poses, "trans": trans, "scale": scale, "kp3d_fit": kpf,
             "tracking": np.array(tracking), "shapes": shapes,
             "betas": np.pad(fitter.betas[:10], (0, max(0, 10 - fitter.betas.size)))}  # fmt: skip
@@ -153,7 +207,7 @@ def main(args) -> int:
     data = load_input(args.input)
     body = load_body_model(args.body if args.body != "open" else cfg.body)
     t0 = time.perf_counter()
-    out = fit_sequence(data, body, cfg)
+    out = fit_sequence(data, body, cfg, smooth=not args.no_smooth)
     dt = time.perf_counter() - t0
     T = data["kp3d"].shape[0]
     c = data.get("conf", np.ones((T, 26)))

@@ -286,9 +286,17 @@ class StreamingFitter:
             timings_ms=timings,
         )
 
-    def fit(self, kp: Keypoints3D, cameras: dict | None = None) -> BodyPose:
-        """Fit one frame of keypoints; returns the frame's BodyPose (always finite)."""
+    def fit(self, kp: Keypoints3D, cameras: dict | None = None,
+            prior: FitState | None = None) -> BodyPose:  # fmt: skip
+        """Fit one frame of keypoints; returns the frame's BodyPose (always finite).
+
+        ``prior``: this frame's estimate from elsewhere (the offline smoother of
+        ``mocapd fit``: its neighbours' midpoint), used as the previous frame's solution
+        would be: the warm start, the temporal term's target and the pose held when the
+        frame has too few keypoints."""
         self._switch_if_ready()
+        if prior is not None:
+            self._prev, self._lost = prior, False
         t0 = time.perf_counter()
         X, conf = sanitize(kp.xyz_m, kp.conf, self.cfg.min_conf)
         if np.count_nonzero(conf) < MIN_KEYPOINTS:

@@ -1,14 +1,23 @@
-"""``mocapd fit``: npz in, npz out; 2D with intrinsics; NaN/inf refused with a clear message."""
+"""``mocapd fit``: npz in, npz out; 2D with intrinsics; the offline smoothing; NaN/inf refused
+with a clear message."""
 
 from __future__ import annotations
+
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from mocapd.daemon.cli import main
+from mocapd.daemon.config import FittingConfig
 from mocapd.fitting.body_model import save_body_model
+from mocapd.fitting.cli_fit import fit_sequence
 from mocapd.fitting.prior import sample_limited_poses
 from mocapd.fitting.toy_body import make_toy_body
+
+sys.path.insert(0, str(Path(__file__).parent))
+from motions import smooth_motion  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -112,6 +121,60 @@ def test_lost_frames_and_wrong_units_are_reported(tmp_path, body_file, capsys):
     assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file)]) == 0
     cap = capsys.readouterr()
     assert "no frame fitted" in cap.out and "6 of 6 frames" in cap.err
+
+
+def _motion_keypoints(T, seed, noise_m):
+    body = make_toy_body()
+    rng = np.random.default_rng(seed)
+    th, trans = smooth_motion(T, rng)
+    kp = body.keypoints(th.reshape(T, 72), None, trans)
+    return body, th, trans, kp, kp + rng.normal(scale=noise_m / np.sqrt(3), size=kp.shape)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_smoothing_removes_the_causal_lag(seed):
+    """The offline fit (forward, backward, two-sided sweep) against the causal pass alone, on
+    a moving person: exact keypoints are followed closer (no lag behind the motion) and with
+    20 mm noise the joints are nearer the truth (each frame uses both neighbours)."""
+    cfg = FittingConfig(fit_shape=False)
+    body, th, trans, kp, _ = _motion_keypoints(20, seed, 0.0)
+    err = {}
+    for smooth in (False, True):
+        out = fit_sequence({"kp3d": kp}, body, cfg, smooth=smooth)
+        err[smooth] = np.linalg.norm(out["kp3d_fit"] - kp, axis=-1).mean()
+    assert err[True] < 0.85 * err[False]
+    body, th, trans, kp, noisy = _motion_keypoints(20, seed, 0.02)
+    gt = body.joints(th.reshape(20, 72), None, trans)
+    for smooth in (False, True):
+        out = fit_sequence({"kp3d": noisy}, body, cfg, smooth=smooth)
+        J = body.joints(out["poses"], out["betas"], out["trans"], out["scale"])
+        err[smooth] = np.linalg.norm(J - gt, axis=-1).mean()
+    assert err[True] < 0.98 * err[False]
+
+
+def test_smoothing_bridges_gaps_and_keeps_the_ends(tmp_path, body_file):
+    """Frames without keypoints: inside the sequence they get their neighbours' midpoint (the
+    gap is bridged, not held), before the first / after the last seen frame the nearest seen
+    pose (not the rest pose at the origin); ``--no-smooth`` is the causal pass alone."""
+    body, th, trans, kp, _ = _motion_keypoints(16, 1, 0.0)
+    conf = np.ones((16, 26))
+    conf[[0, 1, 8, 9, 10, 15]] = 0.0
+    inp, out, raw = tmp_path / "in.npz", tmp_path / "out.npz", tmp_path / "raw.npz"
+    np.savez(inp, kp3d=kp, conf=conf)
+    args = ["fit", str(inp), "--body", str(body_file), "--no-shape"]
+    assert main([*args, "--out", str(out)]) == 0
+    assert main([*args, "--out", str(raw), "--no-smooth"]) == 0
+    z, r = np.load(out), np.load(raw)
+    assert list(z["tracking"][[0, 1, 8, 9, 10, 15]]) == ["lost"] * 6
+    x = z["trans"][:, 0]  # the person walks along +x
+    assert x[7] < x[8] < x[9] < x[10] < x[11]
+    np.testing.assert_allclose(z["trans"][[0, 1]], z["trans"][[2, 2]], atol=0.01)
+    np.testing.assert_allclose(z["trans"][15], z["trans"][14], atol=0.01)
+    np.testing.assert_array_equal(r["trans"][[8, 9, 10]], r["trans"][[7, 7, 7]])  # held
+    np.testing.assert_array_equal(r["poses"][[0, 1]], 0.0)  # nothing seen yet: the rest pose
+    ok = conf > 0
+    for a in (z, r):
+        assert np.linalg.norm(a["kp3d_fit"] - kp, axis=-1)[ok].mean() < 0.005
 
 
 def test_help(capsys):

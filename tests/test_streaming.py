@@ -10,6 +10,7 @@ import pytest
 
 from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.config import FittingConfig
+from mocapd.fitting.refine import FitState
 from mocapd.fitting.rotations import rotvec_to_rotmat
 from mocapd.fitting.streaming import StreamingFitter, views_for
 from mocapd.fitting.toy_body import make_toy_body
@@ -74,6 +75,22 @@ def test_lost_hold_and_reacquire(toy):
     first = f.fit(gone)
     assert first.tracking == "lost" and first.is_finite()
     np.testing.assert_array_equal(first.pose_aa, 0.0)
+
+
+def test_an_outside_prior_replaces_the_previous_frame(toy):
+    """fit(prior=...): the offline smoother's estimate is the warm start and the temporal
+    target (no KAMA after a loss), and the pose a frame without keypoints holds."""
+    th, trans = _motion(4, seed=1)
+    f = StreamingFitter(toy, FittingConfig(iters=3, solver="lm", fit_shape=False))
+    p0 = f.fit(_kp(toy, th[0], trans[0], 0))
+    f.fit(_kp(toy, th[1], trans[1], 1, conf=np.zeros(26)))  # lost: the next would be KAMA's
+    prior = FitState(th[2].copy(), f.betas, 1.0, trans[2].copy())
+    p2 = f.fit(_kp(toy, th[2], trans[2], 2), prior=prior)
+    assert p2.tracking == "tracking" and "kama" not in p2.timings_ms and "kama" in p0.timings_ms
+    held = f.fit(_kp(toy, th[3], trans[3], 3, conf=np.zeros(26)), prior=prior)
+    assert held.tracking == "lost"
+    np.testing.assert_array_equal(held.pose_aa, th[2])
+    np.testing.assert_array_equal(held.trans_m, trans[2])
 
 
 def test_nan_and_low_confidence_keypoints(toy):
