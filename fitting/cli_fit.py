@@ -9,9 +9,9 @@ prior counted once),
 
 Frames are fitted with the streaming fitter (KAMA on the first frame, then warm-started
 refinement), forward and backward, then once more with each frame pulled towards its
-neighbours (:func:`fit_sequence`; ``--no-smooth``: the forward, causal pass only). NaN or inf anywhere in the input is refused,
-naming the array and the first bad frame; a frame with a missing keypoint must
-say so with ``conf = 0`` (and any finite position).
+neighbours (:func:`fit_sequence`; ``--no-smooth``: the forward, causal pass only). NaN or
+inf anywhere in the input is refused, naming the array and the first bad frame; a frame
+with a missing keypoint must say so with ``conf = 0`` (and any finite position).
 """
 
 from __future__ import annotations
