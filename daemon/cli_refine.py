@@ -114,14 +114,14 @@ def main(args) -> int:
         print(f"refine worker: {n} job(s)")
         return 0
     # foreground job
-    from mocapd.fitting.anerf.job import run_job
+    from mocapd.fitting.anerf.job import output_stem, run_job
 
     src = Path(args.target)
     if not src.exists():
         from mocapd.daemon.errors import RecordingError
 
         raise RecordingError(f"{src}: no such recording")
-    out = Path(args.out) if args.out else src.with_name(src.name.split(".")[0] + ".refine")
+    out = Path(args.out) if args.out else src.with_name(output_stem(src) + ".refine")
     stop = threading.Event()
     with _stop_on_signals(stop):
         res = run_job(src, out, cfg, show_progress=not args.no_progress, should_stop=stop.is_set)

@@ -292,7 +292,8 @@ class RefineConfig(Section):
     backend: Literal["local", "ray"] = Field("local", description="run jobs on the local worker or a Ray cluster")
     ray_address: str | None = Field(None, description='Ray cluster address ("auto", "ray://host:10001")')
     preset: Literal["cpu", "gpu"] = Field("cpu", description="size preset of the A-NeRF model and schedule")
-    device: str = Field("auto", description='torch device ("auto", "cpu", "cuda")')
+    device: str = Field("auto", pattern=r"^(auto|cpu|mps|cuda(:[0-9]+)?)$",
+                        description='torch device: "auto", "cpu", "cuda", "cuda:N" or "mps"')
     iters: int | None = Field(None, gt=0, description="override the preset's iteration count")
     nice: int = Field(10, ge=0, le=19, description="worker process niceness")
     cutoff_t_m: float = Field(0.5, gt=0, description="cutoff distance t of h = 1 - sigmoid(tau (v - t))")

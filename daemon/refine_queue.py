@@ -76,6 +76,10 @@ def _check_input(p: Path) -> None:
     if (kind == ".npz") != (p.suffix == ".npz"):  # run_job tells a scene from a recording by the name
         raise MocapError(f"refine: {p} holds {'a zip/npz' if kind == '.npz' else 'an MCAP recording'} "
                          f"but is named {p.suffix or 'without a suffix'}: name it *{kind}")
+    if kind == ".npz":  # a zip, but is it a scene? (poses.npz, AMASS files are zips too)
+        from mocapd.fitting.anerf.scene import read_scene_header
+
+        read_scene_header(p)
 
 
 @dataclass
@@ -87,10 +91,6 @@ class Job:
     options: dict
     path: Path
     error: str | None = None
-
-    @property
-    def stem(self) -> str:
-        return Path(self.input).name.split(".")[0]
 
 
 class RefineQueue:
@@ -509,6 +509,11 @@ class RefineWorker:
 
     def run(self, once: bool = False, poll_s: float = 2.0) -> int:
         """Work until stopped (or, with once, until the queue is empty). Returns jobs handled."""
+        if self.backend is None and getattr(self.cfg, "backend", "local") == "local":
+            # a device this machine lacks fails every job alike: refuse to start instead
+            from mocapd.fitting.anerf.trainer import pick_device
+
+            pick_device(self.cfg.device)
         lower_priority(self.cfg.nice)
         n = 0
         server = None

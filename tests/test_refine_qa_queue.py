@@ -201,12 +201,72 @@ def test_submit_names_an_input_that_cannot_be_a_job(tmp_path, scene_file):
     text.write_text("hello\n")
     misnamed = tmp_path / "scene.mcap"
     misnamed.write_bytes(scene_file.read_bytes())
+    poses = tmp_path / "poses.npz"  # a zip, but a replay's poses, not a scene
+    np.savez(poses, poses=np.zeros((3, 72)))
     for bad, what in [(tmp_path, "not a file"), (text, "neither an MCAP recording nor a saved scene"),
-                      (misnamed, "name it *.npz")]:
+                      (misnamed, "name it *.npz"), (poses, "not a refine scene")]:
         with pytest.raises(MocapError) as e:
             q.submit(bad)
         assert str(bad) in str(e.value) and what in str(e.value)
     assert q.jobs() == []
+
+
+def test_a_device_this_machine_lacks_is_refused_before_any_job_is_taken(tmp_path, scene_file, monkeypatch):
+    """refine.device = "cuda" without CUDA: the config's syntax is fine, the machine is not.
+    The worker refuses to start (naming the key) and the queued job stays pending, instead
+    of every job in the queue failing alike; a foreground job says so before it builds a
+    scene, and leaves no output folder behind. A device that is no device is refused at load."""
+    import torch
+
+    from mocapd.daemon.errors import ConfigError
+    from mocapd.fitting.anerf.job import run_job
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    cfg = refine_cfg(tmp_path).model_copy(update={"device": "cuda"})
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file, {"overrides": TINY})
+    with pytest.raises(ConfigError) as e:
+        RefineWorker(cfg).run(once=True)
+    assert "refine.device = 'cuda'" in str(e.value) and '"cpu"' in str(e.value)
+    assert [(j.id, j.state) for j in q.jobs()] == [(job.id, "pending")]
+    with pytest.raises(ConfigError, match="refine.device = 'cuda:1'"):
+        run_job(scene_file, tmp_path / "fg", cfg, device="cuda:1", overrides=TINY, show_progress=False)
+    assert not (tmp_path / "fg").exists()
+    with pytest.raises(Exception, match="device"):
+        RefineConfig(device="gpu")
+    assert RefineConfig(device="cuda:1").device == "cuda:1"
+
+
+def test_a_failed_foreground_job_leaves_no_empty_folder(tmp_path):
+    from mocapd.daemon.errors import RecordingError
+    from mocapd.fitting.anerf.job import run_job
+
+    bad = tmp_path / "take.npz"
+    np.savez(bad, poses=np.zeros((3, 72)))
+    kept = tmp_path / "kept"
+    kept.mkdir()  # the user's own folder stays, even when the job in it fails
+    for out in (tmp_path / "new", kept):
+        with pytest.raises(RecordingError, match="not a refine scene"):
+            run_job(bad, out, refine_cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert not (tmp_path / "new").exists() and kept.is_dir()
+
+
+def test_recordings_with_dots_in_their_names_get_their_own_outputs(tmp_path, scene_file):
+    """day1.a and day1.b: the default output folder and file names keep everything but the
+    extension, so the second job neither resumes nor overwrites the first one's results."""
+    from mocapd.fitting.anerf.job import output_stem
+
+    assert output_stem("/x/day1.a.mcap") == "day1.a" and output_stem("take.mcap") == "take"
+    for name in ("day1.a.npz", "day1.b.npz"):
+        (tmp_path / name).write_bytes(scene_file.read_bytes())
+        r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "refine", str(tmp_path / name),
+                            "--device", "cpu", "--iters", "2", "--max-side", "16", "--no-progress"],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+    for stem in ("day1.a", "day1.b"):
+        out = tmp_path / f"{stem}.refine"
+        assert (out / f"{stem}.refined.npz").is_file() and (out / f"{stem}.refined.bvh").is_file()
+        assert not list(out.glob("*.corrupt"))
 
 
 def test_status_lists_why_a_job_failed(tmp_path, scene_file):
@@ -377,16 +437,17 @@ def test_a_write_killed_before_its_rename_loses_nothing_and_is_cleaned_up(tmp_pa
 
 
 @pytest.mark.slow
-def test_a_ray_job_that_fails_records_the_jobs_own_error(tmp_path):
+def test_a_ray_job_that_fails_records_the_jobs_own_error(tmp_path, scene_file):
     """Not Ray's wrapping (a remote traceback with terminal colour codes)."""
     ray = pytest.importorskip("ray")
     from mocapd.daemon.refine_queue import RayBackend
 
     bad = tmp_path / "notascene.npz"
-    np.savez(bad, a=np.zeros(3))
+    bad.write_bytes(scene_file.read_bytes())
     cfg = refine_cfg(tmp_path, backend="ray")
     q = RefineQueue(cfg.queue_dir)
     job = q.submit(bad)
+    np.savez(bad, a=np.zeros(3))  # replaced after its submission: no longer a scene
     try:
         RefineWorker(cfg, q, backend=RayBackend(cfg, num_cpus=1)).run(once=True)
     finally:

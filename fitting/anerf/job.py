@@ -8,7 +8,9 @@ writes, atomically:
 - ``<stem>.refined.mcap`` — a copy of the recording plus the refined poses on
   ``/pose_refined`` (each frame keeps its own betas and scale);
 - ``<stem>.refined.npz`` (AMASS) and ``<stem>.refined.bvh``;
-- ``report.json`` and ``renders/*.png``.
+- ``report.json`` and ``renders/*.png``
+
+(``<stem>``: the input's file name without its extension, :func:`output_stem`).
 
 A job's result is a function of its input and settings only, so the local
 worker and a Ray worker write the same files.
@@ -19,6 +21,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -255,6 +258,14 @@ def refined_poses(scene: RefineScene, refined: dict, body=None) -> list:
     return out
 
 
+def output_stem(path) -> str:
+    """The name a job's outputs take from its input: the file name without its extension
+    ("day1.a.mcap" -> "day1.a"; not everything before the first dot, which would give
+    "day1.a.mcap" and "day1.b.mcap" the same output folder and files)."""
+    p = Path(path)
+    return p.stem or p.name
+
+
 def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None, fps: float) -> dict[str, str]:
     """Refined MCAP copy (when there is a recording), AMASS npz and BVH; returns their paths."""
     from mocapd.drivers.outputs.amass import AmassWriter
@@ -313,12 +324,22 @@ def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | N
     also written as ``result.json``; with stop_at, or once should_stop() says
     so, stops early at a checkpoint and returns {"finished": False, "step": n}.
     One job at a time in out_dir (a second raises RecordingError)."""
+    from mocapd.fitting.anerf.trainer import pick_device
+
     input_path = Path(input_path)
     out = Path(out_dir)
+    dev = pick_device(device or cfg.device)  # a device this machine lacks: before anything else
+    made = not out.exists()
     _writable_folder(out)
-    with _folder_lock(out):
-        return _run_job(input_path, out, cfg, device, progress, show_progress, overrides, body, stop_at,
-                        should_stop)
+    try:
+        with _folder_lock(out):
+            return _run_job(input_path, out, cfg, dev, progress, show_progress, overrides, body, stop_at,
+                            should_stop)
+    except BaseException:
+        # a job that failed before writing anything leaves no folder behind that it made
+        if made and out.is_dir() and {p.name for p in out.iterdir()} <= {"job.lock"}:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
 
 
 class FolderBusy(RecordingError):
@@ -334,11 +355,11 @@ def _folder_lock(out: Path):
     return exclusive_lock(out / "job.lock", lambda p: FolderBusy(f"{out}: another refine job is running in this folder ({p})"))
 
 
-def _run_job(input_path: Path, out: Path, cfg, device, progress, show_progress, overrides, body, stop_at,
+def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, overrides, body, stop_at,
              should_stop) -> dict:
     import torch
 
-    from mocapd.fitting.anerf.trainer import ANeRFTrainer, pick_device, settings_from_config
+    from mocapd.fitting.anerf.trainer import ANeRFTrainer, settings_from_config
 
     settings, max_side = settings_from_config(cfg, **(overrides or {}))
     if input_path.suffix == ".npz":
@@ -350,7 +371,6 @@ def _run_job(input_path: Path, out: Path, cfg, device, progress, show_progress, 
             body = load_body_model(getattr(cfg, "body", None) or "open")
         scene = scene_from_recording(input_path, cfg, max_side, body=body,
                                      max_frames=getattr(cfg, "max_frames", None))
-    dev = pick_device(device or cfg.device)
     if dev.type == "cpu":
         # half the cores: a background job shares the machine (and on 2 cores one
         # thread is faster than two fighting the realtime path for them)
@@ -359,7 +379,7 @@ def _run_job(input_path: Path, out: Path, cfg, device, progress, show_progress, 
     rep = trainer.train(show_progress=show_progress, stop_at=stop_at, should_stop=should_stop)
     if not rep.get("iters"):
         return {"finished": False, "step": rep.get("step")}
-    stem = input_path.name.split(".")[0]
+    stem = output_stem(input_path)
     poses = refined_poses(scene, trainer.refined(), body)
     files = write_outputs(out, stem, poses, input_path, scene.fps)
     result = {"finished": True, "input": str(input_path), "report": {k: v for k, v in rep.items() if k != "settings"},

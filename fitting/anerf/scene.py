@@ -20,6 +20,25 @@ from mocapd.fitting.types import SMPL_PARENTS
 SCENE_KIND = "mocapd.anerf.scene/1"
 
 
+def read_scene_header(path: str | Path) -> dict:
+    """A saved scene's header; RecordingError naming the file when it is not a refine scene
+    (not an npz, damaged, no header, or another kind of npz). Reads the header only."""
+    import zipfile
+
+    from mocapd.daemon.errors import RecordingError
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(str(z["header"]))
+    except (OSError, KeyError, ValueError, EOFError, TypeError, AttributeError, zipfile.BadZipFile) as e:
+        # (TypeError / AttributeError: an .npy under an .npz name loads as an array)
+        raise RecordingError(f"{path}: not a refine scene ({type(e).__name__}: {e})") from e
+    if not isinstance(header, dict) or header.get("kind") != SCENE_KIND:
+        kind = header.get("kind") if isinstance(header, dict) else None
+        raise RecordingError(f"{path}: not a refine scene (kind {kind!r}, expected {SCENE_KIND!r})")
+    return header
+
+
 @dataclass
 class RefineScene:
     """F frames × C cameras at H × W.
@@ -84,15 +103,8 @@ class RefineScene:
 
     @classmethod
     def load(cls, path: str | Path) -> RefineScene:
-        from mocapd.daemon.errors import RecordingError
-
-        try:
-            z = np.load(path, allow_pickle=False)
-            header = json.loads(str(z["header"]))
-        except (OSError, KeyError, ValueError) as e:
-            raise RecordingError(f"{path}: not a refine scene: {e}") from e
-        if header.get("kind") != SCENE_KIND:
-            raise RecordingError(f"{path}: kind {header.get('kind')!r}, expected {SCENE_KIND!r}")
+        header = read_scene_header(path)
+        z = np.load(path, allow_pickle=False)
         cams = [CameraModel(c["name"], np.array(c["K"]), np.array(c["dist"]), tuple(c["size_wh"]),
                             np.array(c["R"]), np.array(c["t"])) for c in header["cameras"]]
         return cls(
