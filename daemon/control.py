@@ -27,6 +27,7 @@ import os
 import signal
 import socket
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -34,6 +35,8 @@ from mocapd.daemon.errors import DeviceNotAvailable, MocapError
 
 log = logging.getLogger(__name__)
 SOCKET_NAME = "control.sock"
+# how long a reply waits for the main loop to apply an e-stop or a clear (the client waits 2 s)
+SETTLE_S = 1.5
 
 
 def runtime_dir() -> Path:
@@ -126,12 +129,14 @@ class ControlServer:
         if cmd == "estop":
             if self.on_estop is not None:
                 self.on_estop()
+                self._settle(t, True)
             else:
                 t.estop(latched=True)
             log.warning("e-stop latched by control socket")
         elif cmd == "clear":
             if self.on_clear is not None:
                 self.on_clear()
+                self._settle(t, False)
             elif hasattr(t, "clear_estop"):
                 t.clear_estop()
             else:
@@ -148,6 +153,16 @@ class ControlServer:
         if self.status_extra is not None:
             out.update(self.status_extra())
         return out
+
+    @staticmethod
+    def _settle(t, want: bool, timeout_s: float = SETTLE_S) -> None:
+        """Wait (bounded) until the daemon has applied a request its main loop carries out
+        (``on_estop`` / ``on_clear`` only ask), so the reply says the state that now holds,
+        not the one before. A clear that does not take (an e-stop input still active) is
+        answered with the latched state after ``timeout_s``."""
+        end = time.monotonic() + timeout_s
+        while bool(getattr(t, "estopped", want)) != want and time.monotonic() < end:
+            time.sleep(0.01)
 
     def stop(self) -> None:
         self._stop.set()

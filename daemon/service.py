@@ -191,11 +191,21 @@ class Service:
         return 0 if ok else 1
 
     def _build(self, cfg: Config) -> Pipeline:
-        p = Pipeline(cfg, self.components)
-        if self.preview is not None:
-            p.add_view_listener(self.preview.publish_view)
-            p.add_pose_listener(self.preview.publish_pose)
-        p.start()
+        """A started pipeline for ``cfg``. Any failure is a MocapError (a fault the config or a
+        part did not name is a bug: logged with its traceback, and named by type here), so a
+        reload falls back to the running config instead of ending the daemon; what had started
+        is stopped by :meth:`Pipeline.start` itself."""
+        try:
+            p = Pipeline(cfg, self.components)
+            if self.preview is not None:
+                p.add_view_listener(self.preview.publish_view)
+                p.add_pose_listener(self.preview.publish_pose)
+            p.start()
+        except MocapError:
+            raise
+        except Exception as e:
+            log.exception("building the pipeline of %s failed", cfg.source)
+            raise MocapError(f"{cfg.source}: cannot start the pipeline: {type(e).__name__}: {e}") from e
         if self.estop_latched:
             p.estop(latched=True)
         return p

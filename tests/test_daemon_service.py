@@ -203,6 +203,46 @@ def test_sighup_reloads_a_good_config_and_keeps_the_old_on_a_bad_one(tmp_path, c
     assert "fitting.itres" in caplog.text and "unknown key" in caplog.text
 
 
+def test_a_reload_whose_build_fails_unexpectedly_keeps_the_daemon_running(tmp_path, caplog):
+    """A config that validates but whose pipeline cannot be built (a part raising something
+    no check names, e.g. a ZeroDivisionError in a driver): the reload is refused, the old
+    config is built again and runs on; the daemon does not end."""
+    import dataclasses
+
+    cfg = write_cfg(tmp_path / "m.toml")
+    rig = FakeRig(fps=100)
+    sink = FakeSink(queue_len=10000)
+    comp = make_components(rig, [sink])
+
+    def build_sinks(outputs, d):
+        if any(o.kind == "vmc" for o in outputs):
+            raise ZeroDivisionError("float division by zero")
+        return [sink]
+
+    svc = Service(cfg, dataclasses.replace(comp, build_sinks=build_sinks), Notifier(env={}))
+    seen = {}
+
+    def script():
+        assert svc.started.wait(5)
+        assert wait_until(lambda: len(sink.received) > 5)
+        cfg.write_text(cfg.read_text() + '\n[[outputs]]\nkind = "vmc"\n')
+        kill(signal.SIGHUP)
+        assert wait_until(lambda: svc.reload_failures == 1, 5)
+        n = svc.pipeline.published
+        seen["still_running"] = wait_until(lambda: svc.pipeline.published > n + 5, 3)
+        seen["outputs"] = [o.kind for o in svc.cfg.outputs]
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    try:
+        with caplog.at_level("ERROR"):
+            assert svc.run() == 0
+    finally:
+        t.join(5)
+    assert seen == {"still_running": True, "outputs": []}
+    assert "ZeroDivisionError" in caplog.text and svc.reloads == 0
+
+
 def test_sigusr1_latches_the_estop_and_sigint_stops(tmp_path):
     rig = FakeRig(fps=100)
     comp = make_components(rig)
@@ -282,8 +322,8 @@ def test_control_socket_estop_and_clear_reach_the_pipeline(tmp_path):
         assert svc.started.wait(5)
         sock = tmp_path / "run" / "control.sock"
         assert wait_until(sock.exists, 3)
-        seen["estop"] = send_command("estop", sock)["estop"]
-        assert wait_until(lambda: svc.pipeline.estopped, 3)
+        seen["estop"] = send_command("estop", sock)["estop"]  # the state once applied, not before
+        seen["latched_at_reply"] = svc.pipeline.estopped
         seen["clear"] = send_command("clear", sock)["estop"]
         seen["status"] = send_command("status", sock).get("status", "")
         kill(signal.SIGTERM)
@@ -291,7 +331,8 @@ def test_control_socket_estop_and_clear_reach_the_pipeline(tmp_path):
     t = in_thread(script)
     assert svc.run() == 0
     t.join(5)
-    assert seen["estop"] in (True, False) and seen["clear"] is False and "poses/s" in seen["status"]
+    assert seen["estop"] is True and seen["latched_at_reply"] and seen["clear"] is False
+    assert "poses/s" in seen["status"]
     assert not (tmp_path / "run" / "control.sock").exists()
 
 

@@ -438,3 +438,25 @@ def test_amass_betas_are_the_sequence_median(tmp_path):
     z = np.load(tmp_path / "b.npz")
     np.testing.assert_array_equal(z["betas"], np.zeros(10))
     assert z["betas_per_frame"].shape == (5, 10) and z["betas_per_frame"][0, 0] == 1.0
+
+
+@pytest.mark.parametrize("kind,name", [("bvh", "take.bvh"), ("amass", "take.npz")])
+def test_a_file_sink_never_overwrites_an_earlier_take(tmp_path, kind, name):
+    """The take before a reload (the pipeline and its sinks are built anew on SIGHUP) or a
+    restart stays whole: the next sink on the same path writes take-2, then take-3."""
+    def take(n_frames: int) -> Path:
+        (s,) = build_sinks([OutputConfig(kind=kind, path=name)], config_dir=tmp_path)
+        s.start()
+        for k in range(n_frames):
+            s.submit(make_pose(t_ns=k * 16_666_667))
+        s.stop(2.0)
+        return Path(s.stats()["path"])
+
+    paths = [take(n) for n in (40, 35, 33)]
+    stem, suf = Path(name).stem, Path(name).suffix
+    assert [p.name for p in paths] == [name, f"{stem}-2{suf}", f"{stem}-3{suf}"]
+    for p, n in zip(paths, (40, 35, 33), strict=True):
+        if kind == "bvh":
+            assert len(parse_bvh(p.read_text())[2]) == n
+        else:
+            assert np.load(p)["poses"].shape == (n, 72)

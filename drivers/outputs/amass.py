@@ -21,6 +21,7 @@ import numpy as np
 from mocapd.daemon.errors import RecordingError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import to_yup
+from mocapd.drivers.outputs.takes import take_path
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,8 @@ class AmassSink(EventSink):
         self.writer.write(pose)
 
     def _close(self) -> None:
+        # the file is written now, at the end of the take: never over an earlier take
+        self.path = self.writer.path = take_path(self.path)
         self.writer.close()
         log.info("AMASS npz %s: %d frames", self.path, self.writer.frames)
 

@@ -25,6 +25,7 @@ import numpy as np
 from mocapd.daemon.errors import RecordingError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import LEAVES, rest_offsets, to_yup
+from mocapd.drivers.outputs.takes import take_path
 from mocapd.fitting import rotations as rot
 from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS
 
@@ -192,6 +193,7 @@ class BvhSink(EventSink):
         self._since_flush = 0
 
     def _open(self) -> None:
+        self.path = take_path(self.path)  # never over an earlier take (a reload, a restart)
         self.writer = BvhWriter(self.path, self.fps)
 
     def _handle(self, pose) -> None:
