@@ -111,25 +111,26 @@ class BodyModel:
         meta: dict | None = None,
     ) -> None:
         f = np.float64
-        self.v_template = np.ascontiguousarray(v_template, dtype=f)
-        V = self.v_template.shape[0]
-        sd = np.asarray(shapedirs, dtype=f)
-        if sd.ndim == 2:  # (V*3, B) flat
-            sd = sd.reshape(V, 3, -1)
-        self.shapedirs = np.ascontiguousarray(sd)
-        self.J_regressor = _dense(J_regressor, f)
-        self.weights = _dense(weights, f)
-        self.parents = np.asarray(parents, dtype=np.int64).copy()
-        self.parents[self.parents >= 2**31] = -1  # SMPL pkl: root parent 4294967295
-        self.faces = np.asarray(faces, dtype=np.int64)
-        self.kp_regressor = _dense(kp_regressor, f)
-        if posedirs is not None:
-            pd = np.asarray(posedirs, dtype=f)
-            if pd.ndim == 2:
-                pd = pd.reshape(V, 3, -1)
-            posedirs = np.ascontiguousarray(pd) if np.any(pd) else None
-        self.posedirs = posedirs
         self.name = str(name)
+        who = f"body model {self.name!r}"
+        self.v_template = _dense(v_template, f, "v_template", who)
+        if self.v_template.ndim != 2 or self.v_template.shape[1] != 3:
+            raise ModelError(f"{who}: v_template must be (V, 3), got {self.v_template.shape}")
+        V = self.v_template.shape[0]
+        self.shapedirs = _blend_shapes(_dense(shapedirs, f, "shapedirs", who), V, "shapedirs", who)
+        if self.shapedirs.shape[2] == 0:
+            raise ModelError(f"{who}: shapedirs {self.shapedirs.shape} has no shape components "
+                             "(B = 0 betas)")  # fmt: skip
+        self.J_regressor = _dense(J_regressor, f, "J_regressor", who)
+        self.weights = _dense(weights, f, "weights", who)
+        self.parents = _dense(parents, np.int64, "parents", who)
+        self.parents[self.parents >= 2**31] = -1  # SMPL pkl: root parent 4294967295
+        self.faces = _dense(faces, np.int64, "faces", who)
+        self.kp_regressor = _dense(kp_regressor, f, "kp_regressor", who)
+        if posedirs is not None:
+            pd = _blend_shapes(_dense(posedirs, f, "posedirs", who), V, "posedirs", who)
+            posedirs = pd if np.any(pd) else None
+        self.posedirs = posedirs
         self.joint_names = tuple(str(n) for n in joint_names)
         self.keypoint_names = tuple(str(n) for n in keypoint_names)
         self.meta = dict(meta or {})
@@ -182,12 +183,15 @@ class BodyModel:
         bad = [msg for ok, msg in checks if not ok]
         if bad:
             raise ModelError(f"body model {self.name!r}: bad array shapes: {', '.join(bad)}")
-        if self.parents[0] != -1 or np.any(self.parents[1:] >= np.arange(1, N_JOINTS)):
+        if self.parents[0] != -1 or np.any(
+            (self.parents[1:] < 0) | (self.parents[1:] >= np.arange(1, N_JOINTS))
+        ):
             raise ModelError(f"body model {self.name!r}: parents must be topologically ordered")
         if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= V):
             raise ModelError(f"body model {self.name!r}: face index out of range")
-        for nm in ("v_template", "shapedirs", "J_regressor", "weights", "kp_regressor"):
-            if not np.all(np.isfinite(getattr(self, nm))):
+        for nm in ("v_template", "shapedirs", "J_regressor", "weights", "kp_regressor", "posedirs"):
+            a = getattr(self, nm)
+            if a is not None and not np.all(np.isfinite(a)):
                 raise ModelError(f"body model {self.name!r}: {nm} has NaN/inf")
         if np.any(self.weights.sum(1) <= 0):
             raise ModelError(f"body model {self.name!r}: a vertex has no skin weight")
@@ -418,10 +422,30 @@ class BodyModel:
         )
 
 
-def _dense(a, dtype) -> np.ndarray:
+def _dense(a, dtype, name: str = "array", who: str = "body model") -> np.ndarray:
+    """``a`` (array-like or scipy.sparse) as an own C-contiguous copy of ``dtype`` (normalised
+    in place later); ModelError naming the array if it does not hold numbers."""
     if hasattr(a, "toarray"):  # scipy.sparse
         a = a.toarray()
-    return np.array(a, dtype=dtype, order="C", copy=True)  # own copy: normalised in place
+    try:
+        arr = np.asarray(a)
+        if arr.dtype.kind not in "biuf":
+            raise ValueError(f"dtype {arr.dtype}")
+        return np.array(arr, dtype=dtype, order="C", copy=True)
+    except (TypeError, ValueError) as e:
+        raise ModelError(f"{who}: {name} must be an array of numbers ({e})") from e
+
+
+def _blend_shapes(a: np.ndarray, V: int, name: str, who: str) -> np.ndarray:
+    """(V, 3, B) blend shapes from (V, 3, B) or SMPL's flat (V*3, B); ModelError otherwise."""
+    if a.ndim == 2:
+        if a.shape[0] != 3 * V:
+            raise ModelError(f"{who}: flat {name} must be (V*3, B) = ({3 * V}, B) for V = {V} "
+                             f"vertices, got {a.shape}")  # fmt: skip
+        a = a.reshape(V, 3, -1)
+    if a.ndim != 3 or a.shape[:2] != (V, 3):
+        raise ModelError(f"{who}: {name} must be (V, 3, B) with V = {V}, got {a.shape}")
+    return np.ascontiguousarray(a)
 
 
 def save_body_model(model: BodyModel, path, dtype=np.float32, compress: bool = True) -> Path:
@@ -444,7 +468,14 @@ def _str(d, key, default=""):
     return str(d[key][()]) if key in d else default
 
 
+_REQUIRED = ("v_template", "shapedirs", "J_regressor", "weights", "parents", "faces", "kp_regressor")
+
+
 def _from_mocapd_npz(d, path: Path) -> BodyModel:
+    missing = [k for k in _REQUIRED if k not in d]
+    if missing:
+        raise ModelError(f"{path}: mocapd body model without {', '.join(missing)} "
+                         f"(needs {', '.join(_REQUIRED)})")  # fmt: skip
     meta = {k: _str(d, k) for k in ("licence", "provenance") if k in d}
     return BodyModel(
         v_template=d["v_template"],
@@ -489,6 +520,20 @@ def load_body_model(name_or_path="open") -> BodyModel:
             head = fh.read(4)
     except OSError as e:
         raise ModelError(f"{path}: cannot read the body model file ({e})") from e
+    try:
+        return _load_file(path, head)
+    except ModelError as e:  # every message names the file
+        if str(e).startswith(str(path)):
+            raise
+        raise ModelError(f"{path}: {e}") from e
+    except (ValueError, TypeError, IndexError, KeyError) as e:  # a malformed file not foreseen
+        raise ModelError(f"{path}: not a valid body model ({type(e).__name__}: {e})") from e
+
+
+def _load_file(path: Path, head: bytes) -> BodyModel:
+    import zipfile
+    import zlib
+
     if path.suffix.lower() == ".pkl" or head[:1] == b"\x80":  # a pickle (protocol 2+), any name
         from mocapd.fitting.smpl_io import load_smpl_pkl
 
@@ -499,12 +544,14 @@ def load_body_model(name_or_path="open") -> BodyModel:
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
-    except ValueError as e:  # object arrays need pickle: refused
-        raise ModelError(
-            f"{path}: holds pickled objects, which mocapd refuses to load ({e})"
-        ) from e
-    except (OSError, EOFError) as e:
-        raise ModelError(f"{path}: not a readable npz file ({e})") from e
+    except ValueError as e:
+        if "pickle" in str(e):  # object arrays need pickle: refused
+            raise ModelError(
+                f"{path}: holds pickled objects, which mocapd refuses to load ({e})"
+            ) from e
+        raise ModelError(f"{path}: not a readable npz file ({e})") from e  # a corrupt member
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:  # corrupt zip
+        raise ModelError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from e
     if _str(d, "kind") == FORMAT_KIND:
         return _from_mocapd_npz(d, path)
     if "kintree_table" in d or "f" in d:

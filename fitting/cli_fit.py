@@ -1,24 +1,34 @@
 """``mocapd fit IN.npz --out OUT.npz [--body open|PATH] [--iters N]``: SMPL poses from 3D keypoints.
 
 IN (npz): ``kp3d (T, 26, 3)`` metres in camera space (Halpe-26 order); optional
-``conf (T, 26)``, ``kp2d (T, 26, 2)`` pixels and ``K (3, 3)`` (then L2D is used;
-the 2D points are taken as undistorted). OUT (npz): ``poses (T, 72)``,
+``conf (T, 26)``, ``kp2d (T, 26, 2)`` pixels and ``K (3, 3)`` (then L2D is used), and
+``dist`` (4, 5, 8, 12 or 14 OpenCV coefficients) with which kp2d is undistorted; without
+``dist`` the 2D points are taken as undistorted (``mocapd keypoints`` writes kp2d in the
+original, distorted image with its camera's ``dist``).
+K must have finite positive fx, fy and last row (0, 0, 1). OUT (npz): ``poses (T, 72)``,
 ``betas (10,)`` (the sequence's one shape: its posterior over all frames, the shape
 prior counted once),
 ``trans (T, 3)``, ``scale (T,)``, ``kp3d_fit (T, 26, 3)``, ``tracking (T,)``.
 
 Frames are fitted with the streaming fitter (KAMA on the first frame, then warm-started
 refinement), forward and backward, then once more with each frame pulled towards its
-neighbours (:func:`fit_sequence`; ``--no-smooth``: the forward, causal pass only). NaN or
-inf anywhere in the input is refused, naming the array and the first bad frame; a frame
-with a missing keypoint must say so with ``conf = 0`` (and any finite position).
+neighbours (:func:`fit_sequence`; ``--no-smooth``: the forward, causal pass only). A
+missing keypoint is one with ``conf = 0``: its kp3d / kp2d may be anything, NaN included (as
+``mocapd keypoints`` writes frames without a person). NaN or inf anywhere else (where
+conf > 0, in conf or K, or anywhere when there is no conf) is refused, naming the array
+and the first bad frame. OUT's folder must exist and be writable (checked before fitting);
+a name not ending in ``.npz`` gets ``.npz`` appended, and the path written is printed.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import sys
+import tempfile
 import time
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -44,16 +54,26 @@ def add_arguments(p) -> None:
 
 
 def load_input(path) -> dict:
-    """Read and check IN.npz; raises MocapError naming the bad array and frame."""
+    """Read and check IN.npz; raises MocapError naming the bad array and frame.
+
+    Non-finite kp3d / kp2d values where ``conf == 0`` (missing keypoints) are set to 0."""
     path = Path(path)
+    d = None
     try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError) as e:
-        raise MocapError(f"{path}: cannot read npz ({e})") from e
+        z = np.load(path, allow_pickle=False)
+        if isinstance(z, np.lib.npyio.NpzFile):
+            with z:
+                d = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:
+        # a truncated or corrupt zip (BadZipFile, zlib.error, EOFError; RuntimeError: an
+        # encrypted member or an unknown compression method), a pickle, a text file
+        raise MocapError(f"{path}: cannot read npz ({type(e).__name__}: {e})") from e
+    if d is None:
+        raise MocapError(f"{path}: a single .npy array, not an npz of named arrays "
+                         "(write it with np.savez(path, kp3d=...))")  # fmt: skip
     if "kp3d" not in d:
         raise MocapError(f"{path}: no 'kp3d' array (need kp3d (T,26,3) in metres)")
-    kp = np.asarray(d["kp3d"], dtype=np.float64)
+    kp = _numbers(d["kp3d"], "kp3d", path)
     if kp.ndim == 2:
         kp = kp[None]
     if kp.ndim != 3 or kp.shape[1:] != (26, 3):
@@ -63,27 +83,106 @@ def load_input(path) -> dict:
     shapes = {"conf": (T, 26), "kp2d": (T, 26, 2), "K": (3, 3)}
     for name, shape in shapes.items():
         if name in d:
-            a = np.asarray(d[name], dtype=np.float64)
+            a = _numbers(d[name], name, path)
             if name != "K" and a.shape == shape[1:]:
                 a = a[None]
             if a.shape != shape:
                 raise MocapError(f"{path}: {name} must be {shape}, got {a.shape}")
             out[name] = a
+    if "dist" in d:
+        dist = _numbers(d["dist"], "dist", path).ravel()
+        if dist.size not in (4, 5, 8, 12, 14):
+            raise MocapError(f"{path}: dist must have 4, 5, 8, 12 or 14 OpenCV coefficients, "
+                             f"got {dist.size}")  # fmt: skip
+        if not np.isfinite(dist).all():
+            raise MocapError(f"{path}: dist holds NaN or inf")
+        if "K" not in out:
+            raise MocapError(f"{path}: dist needs K (and kp2d)")
+        out["dist"] = dist
     if ("kp2d" in out) != ("K" in out):
         raise MocapError(f"{path}: kp2d and K go together (L2D needs both)")
-    for name, a in out.items():
-        bad = ~np.isfinite(a)
-        if bad.any():
-            if name == "K":
-                raise MocapError(f"{path}: K holds NaN or inf")
-            frame = int(np.argwhere(bad)[0][0])
+    if "K" in out:
+        K = out["K"]
+        if not np.isfinite(K).all():
+            raise MocapError(f"{path}: K holds NaN or inf")
+        if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
             raise MocapError(
-                f"{path}: {name} holds NaN or inf (first at frame {frame}, {int(bad.sum())} values); "
-                "mark missing keypoints with conf = 0 and a finite position"
+                f"{path}: K is not a camera matrix (need fx = K[0,0] > 0, fy = K[1,1] > 0 and "
+                f"last row (0, 0, 1); got fx {K[0, 0]:g}, fy {K[1, 1]:g}, last row {K[2].tolist()})"
             )
-    if "conf" in out and ((out["conf"] < 0) | (out["conf"] > 1)).any():
-        raise MocapError(f"{path}: conf must be in [0, 1]")
+    if "conf" in out:
+        conf = out["conf"]
+        bad = ~np.isfinite(conf)
+        if bad.any():
+            raise MocapError(f"{path}: conf holds NaN or inf (first at frame "
+                             f"{int(np.argwhere(bad)[0][0])}, {int(bad.sum())} values)")  # fmt: skip
+        if ((conf < 0) | (conf > 1)).any():
+            raise MocapError(f"{path}: conf must be in [0, 1]")
+    for name in ("kp3d", "kp2d"):
+        if name not in out:
+            continue
+        a = out[name]
+        bad = ~np.isfinite(a).all(-1)  # (T, 26)
+        if "conf" in out:
+            seen = bad & (out["conf"] > 0)
+            where = " where conf > 0"
+        else:
+            seen, where = bad, ""
+        if seen.any():
+            frame = int(np.argwhere(seen)[0][0])
+            raise MocapError(
+                f"{path}: {name} holds NaN or inf{where} (first at frame {frame}, "
+                f"{int(seen.sum())} keypoints); mark missing keypoints with conf = 0"
+            )
+        if bad.any():  # only where conf == 0: missing, whatever the value
+            out[name] = np.where(bad[..., None], 0.0, a)
     return out
+
+
+def _numbers(a: np.ndarray, name: str, path: Path) -> np.ndarray:
+    """``a`` as float64, or MocapError naming the array (strings, complex, ...)."""
+    if a.dtype.kind not in "biuf":
+        raise MocapError(f"{path}: {name} must hold numbers, got dtype {a.dtype}")
+    return np.asarray(a, dtype=np.float64)
+
+
+def output_path(out) -> Path:
+    """The path ``--out`` names, checked before any fitting: ``.npz`` appended when the name
+    does not end in it (numpy would append it silently); its folder must exist and take a
+    new file. Raises MocapError naming ``--out``."""
+    p = Path(out).expanduser()
+    if p.is_dir():
+        raise MocapError(f"--out {out}: is a folder; give a file name such as {p / 'fit.npz'}")
+    if p.suffix.lower() != ".npz":
+        p = p.with_name(p.name + ".npz")
+        log.info("--out %s: writing %s", out, p)
+        if p.is_dir():
+            raise MocapError(f"--out {out}: {p} is a folder")
+    folder = p.parent
+    if not folder.is_dir():
+        raise MocapError(f"--out {out}: folder {folder} does not exist")
+    try:  # write a file there: permissions, ACLs and read-only mounts all answer
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as e:
+        raise MocapError(f"--out {out}: cannot write in folder {folder} ({e.strerror or e})") from e
+    if p.exists() and not os.access(p, os.W_OK):
+        raise MocapError(f"--out {out}: {p} exists and is not writable")
+    return p
+
+
+def _save(path: Path, arrays: dict) -> None:
+    """Write OUT next to its final name, then rename: an existing file is never left half
+    written."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:  # a file object: numpy appends nothing to the name
+            np.savez(fh, **arrays)
+        os.replace(tmp, path)
+    except OSError as e:
+        raise MocapError(f"--out {path}: cannot write ({e.strerror or e})") from e
+    finally:
+        tmp.unlink(missing_ok=True)  # gone after the rename; a partial file after a failure
 
 
 def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
@@ -156,7 +255,8 @@ def _run(data: dict, body, cfg, betas, order=None, target=None, done=None) -> di
     conf = data.get("conf", np.ones((T, 26)))
     cams = None
     if "K" in data:
-        cams = {"cam": CameraModel("cam", K=data["K"], dist=np.zeros(5), size_wh=(1, 1))}
+        dist = data.get("dist", np.zeros(5))  # views_for undistorts kp2d with it
+        cams = {"cam": CameraModel("cam", K=data["K"], dist=dist, size_wh=(1, 1))}
     # the whole sequence is one shape window: its posterior (the prior counted once) is OUT's
     fitter = StreamingFitter(body, cfg, betas=betas, shape_frames=T)
     poses = np.zeros((T, 72))
@@ -191,6 +291,8 @@ def _run(data: dict, body, cfg, betas, order=None, target=None, done=None) -> di
 
 
 def main(args) -> int:
+    from pydantic import ValidationError
+
     from mocapd.daemon.config import FittingConfig, load_config
     from mocapd.fitting import load_body_model
 
@@ -203,7 +305,15 @@ def main(args) -> int:
     if args.no_shape:
         upd["fit_shape"] = False
     if upd:
-        cfg = FittingConfig(**{**cfg.model_dump(), **upd})
+        try:
+            cfg = FittingConfig(**{**cfg.model_dump(), **upd})
+        except ValidationError as e:  # e.g. --iters -3: one line naming the option
+            err = e.errors()[0]
+            key = str(err["loc"][0]) if err.get("loc") else ""
+            opt = {"iters": "--iters", "solver": "--solver", "fit_shape": "--no-shape"}.get(key)
+            what = f"{opt} {upd[key]}" if opt and key in upd else f"[fitting] {key}"
+            raise MocapError(f"{what}: {err['msg']}") from e
+    out_path = output_path(args.out)  # before the fit: a bad --out must not cost the work
     data = load_input(args.input)
     body = load_body_model(args.body if args.body != "open" else cfg.body)
     t0 = time.perf_counter()
@@ -213,12 +323,12 @@ def main(args) -> int:
     c = data.get("conf", np.ones((T, 26)))
     err = np.linalg.norm(out["kp3d_fit"] - data["kp3d"], axis=-1)
     mean_err = float((err * c).sum() / max(c.sum(), 1e-12))
-    np.savez(args.out, **out)
+    _save(out_path, out)
     lost = int(np.count_nonzero(out["tracking"] == "lost"))
     err_txt = f"mean keypoint error {1e3 * mean_err:.1f} mm" if lost < T else "no keypoint error (no frame fitted)"
     print(
         f"fitted {T} frames with body {body.name!r} in {dt:.2f} s ({1e3 * dt / max(T, 1):.2f} ms/frame); "
-        f"{err_txt} -> {args.out}"
+        f"{err_txt} -> {out_path}"
     )
     if lost:
         print(f"warning: {lost} of {T} frames had fewer than {MIN_KEYPOINTS} keypoints above "

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from mocapd.daemon.errors import ModelError
-from mocapd.fitting.body_model import BodyModel
+from mocapd.fitting.body_model import BodyModel, _dense
 from mocapd.fitting.types import HALPE_INDEX, N_BETAS, N_JOINTS, N_KP
 
 __all__ = [
@@ -229,20 +229,31 @@ def smpl_arrays_to_model(d: dict, name: str = "smpl") -> BodyModel:
         missing.append("f")
     if missing:
         raise ModelError(f"SMPL model {name!r}: missing keys {missing}")
-    v = np.asarray(d["v_template"], dtype=np.float64)
-    J_reg = d["J_regressor"]
-    J_reg = np.asarray(J_reg.toarray() if hasattr(J_reg, "toarray") else J_reg, dtype=np.float64)
-    kintree = np.asarray(d["kintree_table"]).astype(np.int64)
-    if J_reg.shape[0] != N_JOINTS or kintree.shape[-1] != N_JOINTS:
+    who = f"SMPL model {name!r}"
+    v = _dense(d["v_template"], np.float64, "v_template", who)
+    J_reg = _dense(d["J_regressor"], np.float64, "J_regressor", who)  # dense or scipy.sparse
+    kintree = _dense(d["kintree_table"], np.int64, "kintree_table", who)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ModelError(f"{who}: v_template must be (V, 3), got {v.shape}")
+    if kintree.ndim != 2 or kintree.shape[0] != 2:
+        raise ModelError(f"{who}: kintree_table must be (2, {N_JOINTS}) (parent ids over "
+                         f"joint ids), got {kintree.shape}")  # fmt: skip
+    if J_reg.ndim != 2 or J_reg.shape[0] != N_JOINTS or kintree.shape[-1] != N_JOINTS:
         raise ModelError(
-            f"SMPL model {name!r}: {J_reg.shape[0]} joints; only the 24-joint SMPL body is "
-            "supported (not SMPL-H/SMPL-X)"
+            f"{who}: {J_reg.shape[0] if J_reg.ndim else 0} joints; only the 24-joint SMPL body "
+            "is supported (not SMPL-H/SMPL-X)"
         )
+    if J_reg.shape[1] != v.shape[0]:
+        raise ModelError(f"{who}: J_regressor must be ({N_JOINTS}, V) with V = {v.shape[0]} "
+                         f"vertices of v_template, got {J_reg.shape}")  # fmt: skip
     parents = kintree[0].copy()
     parents[(parents < 0) | (parents >= 2**31)] = -1  # root stored as 4294967295
-    sd = np.asarray(d["shapedirs"], dtype=np.float64)[..., :N_BETAS]
+    sd = _dense(d["shapedirs"], np.float64, "shapedirs", who)
+    if sd.ndim not in (2, 3):  # (V, 3, B) or flat (V*3, B); BodyModel checks the sizes
+        raise ModelError(f"{who}: shapedirs must be (V, 3, B), got {sd.shape}")
+    sd = sd[..., :N_BETAS]
     pd = d.get("posedirs")
-    faces = np.asarray(d.get("f", d.get("faces")), dtype=np.int64)
+    faces = _dense(d.get("f", d.get("faces")), np.int64, "f", who)
     meta = {}
     if "gender" in d:
         g = d["gender"]
@@ -251,11 +262,11 @@ def smpl_arrays_to_model(d: dict, name: str = "smpl") -> BodyModel:
         v_template=v,
         shapedirs=sd,
         J_regressor=J_reg,
-        weights=np.asarray(d["weights"], dtype=np.float64),
+        weights=d["weights"],
         parents=parents,
         faces=faces,
         kp_regressor=smpl_kp_regressor(J_reg, v.shape[0]),
-        posedirs=None if pd is None else np.asarray(pd, dtype=np.float64),
+        posedirs=pd,
         name=name,
         meta=meta,
     )

@@ -170,6 +170,36 @@ def test_load_errors(tmp_path):
         load_body_model(obj)
 
 
+def test_corrupt_and_incomplete_files(tmp_path, toy):
+    """A truncated npz and a body npz without kp_regressor: ModelError naming the file (and
+    the array), not zipfile's BadZipFile or a KeyError."""
+    good = save_body_model(toy, tmp_path / "toy.npz")
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(good.read_bytes()[:3000])
+    with pytest.raises(ModelError, match=r"cut\.npz: not a readable npz file"):
+        load_body_model(cut)
+    with np.load(good) as z:
+        d = {k: z[k] for k in z.files if k != "kp_regressor"}
+    np.savez(tmp_path / "nokp.npz", **d)
+    with pytest.raises(ModelError, match=r"nokp\.npz: mocapd body model without kp_regressor"):
+        load_body_model(tmp_path / "nokp.npz")
+    d = toy.to_arrays()
+    d["parents"] = d["parents"].copy()
+    d["parents"][5] = -3  # not the root, yet no parent
+    np.savez(tmp_path / "par.npz", **d)
+    with pytest.raises(ModelError, match=r"par\.npz: .*parents must be topologically ordered"):
+        load_body_model(tmp_path / "par.npz")
+
+
+@pytest.mark.parametrize("bad", ["flat", "no-betas"])
+def test_bad_shapedirs_in_constructor(toy, bad):
+    V = toy.n_vertices
+    sd = np.zeros((3 * V + 3, 4)) if bad == "flat" else np.zeros((V, 3, 0))
+    with pytest.raises(ModelError, match="shapedirs"):
+        BodyModel(toy.v_template, sd, toy.J_regressor, toy.weights, toy.parents, toy.faces,
+                  toy.kp_regressor)  # fmt: skip
+
+
 def test_global_transforms_reproduce_skinning(toy):
     """vertex = sum_j w_j (R_j s (v - J_j) + T_j) with the returned world transforms."""
     poses, betas = _rand(6, T=2)

@@ -189,3 +189,42 @@ def test_chumpy_operator_nodes_are_refused(tmp_path, smpl_arrays):
             pickle.dump(d, f, protocol=2)
     with pytest.raises(ModelError, match="not a plain Ch"):
         load_body_model(path)
+
+
+def _without_posedirs(arrays):
+    return {k: v for k, v in arrays.items() if k != "posedirs"}
+
+
+@pytest.mark.parametrize(
+    "key,value,msg",
+    [
+        ("J_regressor", lambda a: a["J_regressor"][:, :100], r"J_regressor must be \(24, V\)"),
+        ("shapedirs", lambda a: np.zeros((100, 10)), r"flat shapedirs must be \(V\*3, B\)"),
+        ("shapedirs", lambda a: np.zeros((3 * V, 0)), r"shapedirs .* no shape components"),
+        ("shapedirs", lambda a: np.zeros((V, 3, 0)), r"shapedirs .* no shape components"),
+        ("posedirs", lambda a: np.ones((100, 207)), r"flat posedirs must be \(V\*3, B\)"),
+        ("kintree_table", lambda a: a["kintree_table"][0], r"kintree_table must be \(2, 24\)"),
+        ("v_template", lambda a: np.full((V, 3), "x"), r"v_template must be an array of numbers"),
+        ("weights", lambda a: a["weights"][:, :10], r"weights \(6890, 10\)"),
+    ],
+    ids=["J-columns", "flat-shapedirs", "flat-0-betas", "0-betas", "flat-posedirs",
+         "1d-kintree", "string-vertices", "weights"],  # fmt: skip
+)
+def test_malformed_smpl_npz_is_a_model_error(tmp_path, smpl_arrays, key, value, msg):
+    """A malformed SMPL file is a ModelError naming the file and the array, never numpy's
+    broadcast / reshape / index error."""
+    d = _without_posedirs(smpl_arrays)
+    d[key] = value(smpl_arrays)
+    path = tmp_path / "SMPL_BAD.npz"
+    np.savez(path, **d)
+    with pytest.raises(ModelError, match=r"SMPL_BAD\.npz: .*" + msg):
+        load_body_model(path)
+
+
+def test_malformed_smpl_pkl_names_the_file(tmp_path, smpl_arrays):
+    d = _without_posedirs(smpl_arrays)
+    d["kintree_table"] = d["kintree_table"][0]
+    path = tmp_path / "bad.pkl"
+    _write_pkl(path, d)
+    with pytest.raises(ModelError, match=r"bad\.pkl: .*kintree_table must be \(2, 24\)"):
+        load_body_model(path)

@@ -1,14 +1,17 @@
 """``mocapd fit``: npz in, npz out; 2D with intrinsics; the offline smoothing; NaN/inf refused
-with a clear message."""
+with a clear message (but not at conf = 0: missing); unreadable files, bad options, K and
+--out refused in one line, --out before any fitting."""
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.cli import main
 from mocapd.daemon.config import FittingConfig
 from mocapd.fitting.body_model import save_body_model
@@ -121,6 +124,157 @@ def test_lost_frames_and_wrong_units_are_reported(tmp_path, body_file, capsys):
     assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file)]) == 0
     cap = capsys.readouterr()
     assert "no frame fitted" in cap.out and "6 of 6 frames" in cap.err
+
+
+def _fit(inp, out, body_file, *extra):
+    return main(["fit", str(inp), "--out", str(out), "--body", str(body_file), *extra])
+
+
+def _one_error_line(capsys, *parts):
+    err = capsys.readouterr().err
+    line = next((ln for ln in err.splitlines() if ln.startswith("mocapd fit: error: ")), "")
+    assert all(p in line for p in parts), err
+    assert "Traceback" not in err
+
+
+def test_unreadable_input_files(tmp_path, body_file, capsys):
+    """A truncated npz, an .npy under an .npz name and a kp3d of strings: one line naming the
+    file (and the array), no traceback."""
+    _, _, _, kp = _seq(4)
+    ok = tmp_path / "ok.npz"
+    np.savez(ok, kp3d=kp, conf=np.ones((4, 26)))
+    cut = tmp_path / "t.npz"
+    cut.write_bytes(ok.read_bytes()[:2000])  # head -c 2000
+    out = tmp_path / "o.npz"
+    assert _fit(cut, out, body_file) == 2
+    _one_error_line(capsys, "t.npz", "cannot read npz", "BadZipFile")
+    npy = tmp_path / "arr.npz"
+    with open(npy, "wb") as fh:
+        np.save(fh, kp)
+    assert _fit(npy, out, body_file) == 2
+    _one_error_line(capsys, "arr.npz", "single .npy array")
+    np.savez(tmp_path / "s.npz", kp3d=np.full((4, 26, 3), "1.0"))
+    assert _fit(tmp_path / "s.npz", out, body_file) == 2
+    _one_error_line(capsys, "s.npz", "kp3d must hold numbers")
+    assert _fit(ok, out, cut) == 2  # the same truncated file as --body
+    _one_error_line(capsys, "t.npz", "not a readable npz")
+    assert not out.exists()
+
+
+def test_missing_keypoints_may_be_nan_where_conf_is_zero(tmp_path, body_file, capsys):
+    """``mocapd keypoints`` writes NaN kp3d and kp2d with conf = 0 for a frame without a
+    person (and may for single missing keypoints): fit takes them as missing. NaN where
+    conf > 0, or without any conf, is still refused, naming array and frame."""
+    body, th, trans, kp = _seq(6)
+    K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
+    h = kp @ K.T
+    kp2d = h[..., :2] / h[..., 2:]
+    conf = np.ones((6, 26))
+    conf[4] = 0.0  # no person
+    conf[1, 7] = 0.0  # one keypoint missing
+    kp3d, uv = kp.copy(), kp2d.copy()
+    kp3d[4], uv[4] = np.nan, np.nan
+    kp3d[1, 7], uv[1, 7] = np.inf, np.nan
+    inp, out = tmp_path / "kp.npz", tmp_path / "o.npz"
+    np.savez(inp, kp3d=kp3d, conf=conf, kp2d=uv, K=K, found=conf.any(1))
+    assert _fit(inp, out, body_file, "--iters", "5") == 0
+    assert "fitted 6 frames" in capsys.readouterr().out
+    with np.load(out) as z:
+        assert z["tracking"][4] == "lost"
+        assert all(np.isfinite(z[k]).all() for k in ("poses", "trans", "scale", "kp3d_fit"))
+        ok = conf > 0
+        assert np.linalg.norm(z["kp3d_fit"] - kp, axis=-1)[ok].mean() < 0.01
+    out.unlink()
+    conf[2, 3] = 0.5  # seen, and NaN: refused
+    kp3d[2, 3] = np.nan
+    np.savez(inp, kp3d=kp3d, conf=conf, kp2d=uv, K=K)
+    assert _fit(inp, out, body_file) == 2
+    _one_error_line(capsys, "kp3d holds NaN or inf where conf > 0", "frame 2")
+    np.savez(inp, kp3d=kp3d)  # no conf: every NaN is refused
+    assert _fit(inp, out, body_file) == 2
+    _one_error_line(capsys, "kp3d holds NaN or inf", "frame 1")
+    assert not out.exists()
+
+
+def test_kp2d_undistorted_with_dist(tmp_path, body_file):
+    """kp2d in a distorted image with its ``dist``: fit undistorts it (the fitted keypoints,
+    projected with the same distortion, land on the observed pixels)."""
+    body, th, trans, kp = _seq(3)
+    K = np.array([[800.0, 0, 640], [0, 800.0, 360], [0, 0, 1]])
+    dist = np.array([-0.35, 0.12, 0.0, 0.0, 0.0])
+    cam = CameraModel("c", K=K, dist=dist, size_wh=(1280, 720))
+    kp2d = cam.project_cam(kp)
+    err = {}
+    for with_dist in (True, False):
+        inp, out = tmp_path / f"in{with_dist}.npz", tmp_path / f"out{with_dist}.npz"
+        arrs = dict(kp3d=kp + [0.0, 0.0, 0.04], kp2d=kp2d, K=K)  # depth biased, 2D exact
+        np.savez(inp, **(dict(arrs, dist=dist) if with_dist else arrs))
+        assert _fit(inp, out, body_file, "--iters", "10") == 0
+        with np.load(out) as z:
+            err[with_dist] = np.linalg.norm(cam.project_cam(z["kp3d_fit"]) - kp2d, axis=-1).mean()
+    assert err[True] < 2.0 and err[True] < 0.5 * err[False]
+
+
+@pytest.mark.parametrize(
+    "K",
+    [np.zeros((3, 3)), np.diag([-500.0, 500.0, 1.0]), np.diag([500.0, 0.0, 1.0]),
+     np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 0]])],  # fmt: skip
+    ids=["zeros", "negative-fx", "zero-fy", "last-row"],
+)
+def test_bad_intrinsics_refused(tmp_path, body_file, capsys, K):
+    _, _, _, kp = _seq(2)
+    inp = tmp_path / "in.npz"
+    np.savez(inp, kp3d=kp, kp2d=np.zeros((2, 26, 2)), K=K)
+    assert _fit(inp, tmp_path / "o.npz", body_file) == 2
+    _one_error_line(capsys, "in.npz: K is not a camera matrix")
+
+
+def test_bad_option_values_refused(tmp_path, body_file, capsys):
+    _, _, _, kp = _seq(2)
+    inp = tmp_path / "in.npz"
+    np.savez(inp, kp3d=kp)
+    assert _fit(inp, tmp_path / "o.npz", body_file, "--iters", "-3") == 2
+    _one_error_line(capsys, "--iters -3", "greater than or equal to 0")
+
+
+def test_out_checked_before_fitting(tmp_path, body_file, capsys, monkeypatch):
+    """--out in a folder that does not exist, or naming a folder: refused before any fitting;
+    a name without .npz gets it, and the path printed is the one written."""
+    import mocapd.fitting.cli_fit as cli_fit
+
+    _, _, _, kp = _seq(2)
+    inp = tmp_path / "in.npz"
+    np.savez(inp, kp3d=kp)
+
+    def no_fit(*a, **k):
+        raise AssertionError("fitted before checking --out")
+
+    with monkeypatch.context() as m:
+        m.setattr(cli_fit, "fit_sequence", no_fit)
+        assert _fit(inp, tmp_path / "newdir" / "o.npz", body_file) == 2
+        _one_error_line(capsys, "--out", "newdir", "does not exist")
+        (tmp_path / "adir").mkdir()
+        assert _fit(inp, tmp_path / "adir", body_file) == 2
+        _one_error_line(capsys, "--out", "adir", "is a folder")
+    assert _fit(inp, tmp_path / "noext", body_file, "--iters", "1") == 0
+    written = tmp_path / "noext.npz"
+    assert capsys.readouterr().out.rstrip().endswith(f"-> {written}")
+    assert written.is_file() and not (tmp_path / "noext").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "in.npz", "noext.npz"]
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root writes anywhere")
+def test_out_folder_not_writable(tmp_path, body_file, capsys):
+    _, _, _, kp = _seq(2)
+    inp, ro = tmp_path / "in.npz", tmp_path / "ro"
+    np.savez(inp, kp3d=kp)
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        assert _fit(inp, ro / "o.npz", body_file) == 2
+        _one_error_line(capsys, "--out", "cannot write in folder")
+    finally:
+        ro.chmod(0o755)
 
 
 def _motion_keypoints(T, seed, noise_m):
