@@ -46,11 +46,34 @@ class CameraModel:
     # -- construction -------------------------------------------------------
     @classmethod
     def from_fov(cls, name: str, size_wh: tuple[int, int], hfov_deg: float) -> CameraModel:
-        """An uncalibrated pinhole camera from a horizontal field of view."""
+        """An uncalibrated pinhole camera from a horizontal field of view (0 < hfov < 180 degrees;
+        ValueError otherwise, or for a non-positive size)."""
         w, h = size_wh
+        if not (np.isfinite(hfov_deg) and 0 < hfov_deg < 180):
+            raise ValueError(f"camera {name!r}: horizontal FOV must be between 0 and 180 degrees, got {hfov_deg}")
+        if not (w > 0 and h > 0):
+            raise ValueError(f"camera {name!r}: image size must be positive, got {w}x{h}")
         f = 0.5 * w / np.tan(0.5 * np.deg2rad(hfov_deg))
         K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
         return cls(name=name, K=K, dist=np.zeros(5), size_wh=size_wh)
+
+    def intrinsics_problems(self) -> list[str]:
+        """What makes this camera's intrinsics unusable (empty when they are fine): fx, fy
+        finite and > 0, cx, cy finite, distortion finite, size positive."""
+        K, out = self.K, []
+        for key, v in (("fx", K[0, 0]), ("fy", K[1, 1])):
+            if not (np.isfinite(v) and v > 0):
+                out.append(f"{key} must be a finite number > 0, got {v}")
+        for key, v in (("cx", K[0, 2]), ("cy", K[1, 2])):
+            if not np.isfinite(v):
+                out.append(f"{key} must be finite, got {v}")
+        if not out and not np.all(np.isfinite(K)):
+            out.append(f"matrix must be finite, got {K.tolist()}")
+        if not np.all(np.isfinite(self.dist)):
+            out.append(f"distortions must be finite, got {[float(v) for v in self.dist]}")
+        if not (self.size_wh[0] > 0 and self.size_wh[1] > 0):
+            out.append(f"size must be positive, got {list(self.size_wh)}")
+        return out
 
     # -- geometry -----------------------------------------------------------
     @property
@@ -153,10 +176,14 @@ class CameraModel:
         allowed when each side differs by at most ``rtol`` — the Pose2Sim demo's
         videos are 1080 px wide where the 1088 px sensor was calibrated, and
         triangulation on them fits best with the right-hand columns cut.
-        Raises ValueError for anything else.
+        Raises ValueError for anything else, and for a non-positive size.
         """
         w0, h0 = self.size_wh
         w, h = int(size_wh[0]), int(size_wh[1])
+        if not (w0 > 0 and h0 > 0):
+            raise ValueError(f"camera {self.name!r}: calibrated size must be positive, got {w0}x{h0}")
+        if not (w > 0 and h > 0):
+            raise ValueError(f"camera {self.name!r}: frame size must be positive, got {w}x{h}")
         if (w, h) == (w0, h0):
             return self
         sx, sy = w / w0, h / h0

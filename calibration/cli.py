@@ -9,9 +9,13 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
+import math
 import re
+import tomllib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -19,13 +23,31 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
+def number_arg(cast: Callable = float, low: float = 0.0, high: float | None = None,
+               low_inclusive: bool = False) -> Callable[[str], float]:
+    """An argparse ``type=``: ``cast(text)``, finite, above ``low`` (or equal, with
+    ``low_inclusive``) and below ``high``; argparse names the option in its one-line error."""
+    rule = (f">= {low:g}" if low_inclusive else f"> {low:g}") if high is None else \
+        f"between {low:g} and {high:g}{' (exclusive)' if not low_inclusive else ''}"
+
+    def parse(text: str):
+        v = cast(text)  # ValueError: argparse says "invalid float value: 'x'"
+        if not (math.isfinite(v) and (v >= low if low_inclusive else v > low) and (high is None or v < high)):
+            kind = "an integer" if cast is int else "a number"
+            raise argparse.ArgumentTypeError(f"must be {kind} {rule}, got {text!r}")
+        return v
+
+    parse.__name__ = cast.__name__
+    return parse
+
+
 def _board_args(p) -> None:
     p.add_argument("--board", choices=("checkerboard", "charuco"), default="checkerboard", help="target kind")
     p.add_argument("--corners", default="4x7", help="inner corners, COLSxROWS (ChArUco: squares minus one)")
-    p.add_argument("--square-mm", type=float, default=60.0, help="square side in millimetres")
-    p.add_argument("--marker-mm", type=float, default=None, help="ChArUco marker side (default 0.75 square)")
+    p.add_argument("--square-mm", type=number_arg(), default=60.0, help="square side in millimetres")
+    p.add_argument("--marker-mm", type=number_arg(), default=None, help="ChArUco marker side (default 0.75 square)")
     p.add_argument("--dictionary", default="DICT_4X4_50", help="ChArUco ArUco dictionary")
-    p.add_argument("--every-s", type=float, default=0.5, help="videos: sample a frame this often (seconds)")
+    p.add_argument("--every-s", type=number_arg(), default=0.5, help="videos: sample a frame this often (seconds)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -45,18 +67,22 @@ def add_arguments(p) -> None:
                     help="camera name and its images (sorted order = frame order), a folder or a video; repeat")
     _board_args(pe)
     pe.add_argument("--refine-intrinsics", action="store_true", help="let the bundle adjustment move K and dist")
+    pe.add_argument("--only-given", action="store_true",
+                    help="write only the cameras given with --camera (without it, every camera of --intrinsics "
+                         "must be given: the others' poses are in another world frame)")
     pe.add_argument("--out", required=True, help="calibration TOML to write")
 
     pq = sub.add_parser("import-qca", help="convert a Qualisys .qca.txt calibration to TOML")
     pq.add_argument("file")
-    pq.add_argument("--binning", type=int, default=1, help="pixel binning factor (2 for 540p on a 1080p sensor)")
+    pq.add_argument("--binning", type=number_arg(int, 1, low_inclusive=True), default=1,
+                    help="pixel binning factor (2 for 540p on a 1080p sensor)")
     pq.add_argument("--y-up", action="store_true", help="re-express the z-up Qualisys world with y up")
-    pq.add_argument("--out", required=True)
+    pq.add_argument("--out", required=True, help="calibration TOML to write")
 
     pb = sub.add_parser("board", help="write a printable board image (PNG)")
     _board_args(pb)
-    pb.add_argument("--px-per-square", type=int, default=200, help="resolution of the image")
-    pb.add_argument("--out", required=True, help="PNG to write")
+    pb.add_argument("--px-per-square", type=number_arg(int), default=200, help="resolution of the image")
+    pb.add_argument("--out", required=True, help="image to write (.png, .bmp, .tif, .jpg)")
 
     ps = sub.add_parser("show", help="print a calibration file (TOML or .qca.txt)")
     ps.add_argument("file")
@@ -76,6 +102,12 @@ def main(args) -> int:
 def _board_png(args) -> int:
     import cv2
 
+    from mocapd.calibration.intrinsics import image_out_problem
+    from mocapd.daemon.errors import ConfigError
+
+    why = image_out_problem(args.out)
+    if why:
+        raise ConfigError(f"--out {args.out}: {why}")
     board = _board(args)
     img = board.render(px_per_square=args.px_per_square, margin_px=args.px_per_square // 2)
     if not cv2.imwrite(args.out, img):
@@ -99,12 +131,50 @@ def _board(args):
         raise ConfigError(str(e)) from e
 
 
+def _out_toml(text: str) -> Path:
+    """``--out``: a path ending in .toml that is free, empty, or already a calibration TOML.
+
+    Anything else that is there (a Qualisys file, a daemon config, an image) would be
+    destroyed by writing: refused with ConfigError, saying what the file is.
+    """
+    from mocapd.daemon.errors import ConfigError
+
+    p = Path(text)
+    if p.suffix.lower() != ".toml":
+        raise ConfigError(f"--out {p}: calibrations are written as TOML: give a path ending in .toml")
+    if p.exists() and not p.is_file():
+        raise ConfigError(f"--out {p}: is a folder, not a calibration TOML")
+    if p.is_file() and p.stat().st_size > 0:
+        what = _not_calibration(p)
+        if what:
+            raise ConfigError(f"--out {p}: exists and is {what}, not a mocapd calibration TOML; "
+                              "refusing to overwrite it (choose another --out)")
+    return p
+
+
+def _not_calibration(p: Path) -> str | None:
+    """What ``p`` is when it is not a calibration TOML (a TOML with a camera table); None if it is."""
+    try:
+        doc = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        return "a binary file"
+    except OSError as e:
+        return f"unreadable ({e.strerror})"
+    except tomllib.TOMLDecodeError:
+        head = p.read_text(encoding="utf-8", errors="replace").lstrip()[:200].lower()
+        return "an XML file (a Qualisys calibration?)" if head.startswith("<") else "not valid TOML"
+    if any(isinstance(t, dict) and "matrix" in t for t in doc.values()):
+        return None
+    keys = ", ".join(list(doc)[:5])
+    return f"a TOML file without a camera table (keys: {keys})" if keys else "a TOML file without a camera table"
+
+
 def _merge_into(out: Path, cams: dict, metadata: dict) -> tuple[dict, dict]:
     """Existing cameras of ``out`` (if any) updated with ``cams``."""
     from mocapd.calibration.formats import read_calibration
 
     merged, meta = {}, {}
-    if out.exists():
+    if out.is_file() and out.stat().st_size > 0:
         merged, meta = read_calibration(out)
     merged.update(cams)
     meta.update(metadata)
@@ -113,15 +183,27 @@ def _merge_into(out: Path, cams: dict, metadata: dict) -> tuple[dict, dict]:
 
 def _intrinsics(args) -> int:
     from mocapd.calibration.formats import save_calibration
-    from mocapd.calibration.intrinsics import calibrate_intrinsics
+    from mocapd.calibration.intrinsics import (
+        calibrate_intrinsics,
+        image_out_problem,
+        missing_sources,
+    )
+    from mocapd.daemon.errors import ConfigError
 
     board = _board(args)
-    out = Path(args.out)
+    out = _out_toml(args.out)
+    missing = missing_sources(args.images)
+    if missing:
+        raise ConfigError(f"no such file or folder: {', '.join(missing)}")
     first = Path(args.images[0])
     folder = first.name if first.is_dir() else first.parent.name
     m = re.search(r"cam[_-]?\d+", folder, re.IGNORECASE)
     name = args.name or (m.group(0) if m else folder) or "cam"
     png = Path(args.png) if args.png else out.with_name(f"{out.stem}_{name}_detections.png")
+    why = image_out_problem(png)
+    if why:
+        raise ConfigError(f"--png {png}: {why}")
+    _merge_into(out, {}, {})  # an unreadable --out is said before the detection work, not after
     res = calibrate_intrinsics(args.images, board, name=name, progress=not args.no_progress, k3=args.k3,
                                png=png, every_s=args.every_s)
     cams, meta = _merge_into(out, {}, {})
@@ -138,9 +220,11 @@ def _intrinsics(args) -> int:
 def _extrinsics(args) -> int:
     from mocapd.calibration.extrinsics import calibrate_extrinsics, detect_views
     from mocapd.calibration.formats import load_calibration, save_calibration
+    from mocapd.calibration.intrinsics import missing_sources
     from mocapd.daemon.errors import ConfigError
 
     board = _board(args)
+    out = _out_toml(args.out)
     intr = load_calibration(args.intrinsics)
     sources = {}
     for spec in args.camera:
@@ -148,29 +232,42 @@ def _extrinsics(args) -> int:
             raise ConfigError(f"--camera {spec[0]}: give the camera's images, folder or video after its name")
         if spec[0] not in intr:
             raise ConfigError(f"--camera {spec[0]}: not in {args.intrinsics} (has {sorted(intr)})")
+        if spec[0] in sources:
+            raise ConfigError(f"--camera {spec[0]}: given twice")
+        missing = missing_sources(spec[1:])
+        if missing:
+            raise ConfigError(f"--camera {spec[0]}: no such file or folder: {', '.join(missing)}")
         sources[spec[0]] = spec[1:]
+    # The solved poses are in the board's world; any other camera's pose is in another one
+    # (Qualisys', an older board's, or none at all), so it never goes into the same file.
+    others = [n for n in intr if n not in sources]
+    if others and not args.only_given:
+        raise ConfigError(f"--camera: {', '.join(others)} of {args.intrinsics} not given: their poses are in "
+                          f"another world frame than the board's; give them too, or pass --only-given to "
+                          f"write only {', '.join(sources)}")
     dets = detect_views(board, sources, progress=not args.no_progress, every_s=args.every_s)
     for n, d in dets.items():
         log.info("%s: board in %d views", n, len(d))
     res = calibrate_extrinsics(board, {n: intr[n] for n in sources}, dets,
                                refine_intrinsics=args.refine_intrinsics)
-    out = Path(args.out)
-    cams = dict(intr)
-    cams.update(res.cameras)
+    cams = {n: res.cameras[n] for n in intr if n in res.cameras}
     save_calibration(cams, out, {"adjusted": True, "error": round(res.rms_px, 4),
                                  "world": "board at frame " + str(res.reference_frame)})
     print(res.summary())
-    print(f"wrote {out}")
+    if others:
+        log.warning("left out %s (not given with --camera, so not in the board's world frame)", ", ".join(others))
+    print(f"wrote {out} ({len(cams)} cameras" + (f"; left out {', '.join(others)})" if others else ")"))
     return 0
 
 
 def _import_qca(args) -> int:
     from mocapd.calibration.formats import import_qca, save_calibration, to_y_up
 
+    out = _out_toml(args.out)
     cams = import_qca(args.file, binning_factor=args.binning)
     if args.y_up:
         cams = to_y_up(cams)
-    save_calibration(cams, args.out, {"source": f"qualisys {Path(args.file).name}",
+    save_calibration(cams, out, {"source": f"qualisys {Path(args.file).name}",
                                       "world_up": "y" if args.y_up else "z"})
     print(f"wrote {args.out}: {len(cams)} cameras ({', '.join(cams)})")
     return 0

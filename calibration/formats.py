@@ -154,9 +154,12 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
     - ``binning_factor`` (2 when filming 540p on a 1080p sensor) divides the
       pixel quantities.
 
-    The world frame stays Qualisys' (z up, metres).
+    The world frame stays Qualisys' (z up, metres). Raises :class:`ConfigError` for a
+    ``binning_factor`` below 1 and for a camera whose intrinsics are unusable.
     """
     p = Path(path)
+    if not (isinstance(binning_factor, int | np.integer) and binning_factor >= 1):
+        raise ConfigError(f"{p}: binning factor must be an integer >= 1, got {binning_factor!r}")
     try:
         root = ET.parse(p).getroot()
     except (OSError, ET.ParseError) as e:
@@ -191,6 +194,8 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
             p2 = float(intr.get("tangentalDistortion2", 0.0))
             r = [float(tr.get(f"r{a}{c}")) for a in (1, 2, 3) for c in (1, 2, 3)]
             centre_m = np.array([float(tr.get(k)) for k in ("x", "y", "z")]) / 1000.0
+            if not (np.all(np.isfinite(r)) and np.all(np.isfinite(centre_m))):
+                raise ValueError("<transform> values must be finite")
         except (KeyError, TypeError, ValueError) as e:
             raise ConfigError(f"{p}: camera {name!r}: missing or bad value: {e}") from e
         # r11 r12 r13 are the first column: camera → world rotation.
@@ -201,7 +206,11 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
         t = -R_w2c @ centre_m
         K = np.array([[fx, skew, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         dist = np.array([k1, k2, p1, p2, k3])
-        cams[name] = CameraModel(name=name, K=K, dist=dist, size_wh=(round(w), round(h)), R=R_w2c, t=t)
+        cam = CameraModel(name=name, K=K, dist=dist, size_wh=(round(w), round(h)), R=R_w2c, t=t)
+        problems = cam.intrinsics_problems()
+        if problems:
+            raise ConfigError(f"{p}: camera {name!r}: " + "; ".join(problems))
+        cams[name] = cam
     if not cams:
         raise ConfigError(f"{p}: no <camera> in Qualisys calibration")
     return cams
@@ -235,7 +244,13 @@ def _camera_from_table(key: str, table: Mapping, source: str) -> CameraModel:
         t = np.array(table.get("translation", [0.0, 0.0, 0.0]), dtype=np.float64).ravel()
         if bool(table.get("fisheye", False)):
             raise ConfigError(f"{where}: fisheye cameras are not supported")
-        return CameraModel(name=name, K=K, dist=dist, size_wh=size_wh, R=R, t=t)
+        cam = CameraModel(name=name, K=K, dist=dist, size_wh=size_wh, R=R, t=t)
+        problems = cam.intrinsics_problems()
+        if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(t))):
+            problems.append("rotation and translation must be finite")
+        if problems:
+            raise ConfigError(f"{where}: camera {name!r}: " + "; ".join(problems))
+        return cam
     except ConfigError:
         raise
     except (KeyError, IndexError, TypeError, ValueError, cv2.error) as e:

@@ -30,6 +30,8 @@ log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = set(cv2_capture.IMAGE_SUFFIXES)
 VIDEO_SUFFIXES = set(cv2_capture.VIDEO_SUFFIXES)
 _SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+# what a board image or detections sheet may be written as (lossless first)
+IMAGE_OUT_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
 
 
 class CalibrationError(MocapError):
@@ -60,8 +62,27 @@ class Board:
             raise ValueError(f"board kind must be checkerboard or charuco, got {self.kind!r}")
         if min(self.corners) < 2:
             raise ValueError(f"a board needs at least 2x2 inner corners, got {self.corners}")
-        if self.square_m <= 0:
-            raise ValueError("square size must be positive")
+        if not (math.isfinite(self.square_m) and self.square_m > 0):
+            raise ValueError(f"square size must be a positive number, got {self.square_m * 1000:g} mm")
+        if self.kind == "charuco":
+            self._check_charuco()
+
+    def _check_charuco(self) -> None:
+        """Marker inside its square, and no more markers than the dictionary holds (OpenCV
+        asserts, or raises SystemError, on either)."""
+        if self.marker_m is not None and not (math.isfinite(self.marker_m) and 0 < self.marker_m < self.square_m):
+            raise ValueError(f"--marker-mm must be positive and smaller than the square "
+                             f"({self.square_m * 1000:g} mm), got {self.marker_m * 1000:g}")
+        if not hasattr(cv2, "aruco"):
+            return  # charuco_board() says so when the board is used
+        if not self.dictionary.startswith("DICT_") or not hasattr(cv2.aruco, self.dictionary):
+            raise ValueError(f"unknown ArUco dictionary {self.dictionary!r} (e.g. DICT_4X4_50, DICT_5X5_100)")
+        size = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary)).bytesList.shape[0]
+        c, r = self.corners
+        n = (c + 1) * (r + 1) // 2
+        if n > size:
+            raise ValueError(f"a {c + 1}x{r + 1}-square ChArUco board needs {n} markers, {self.dictionary} has "
+                             f"{size}: use fewer --corners or a larger --dictionary (DICT_4X4_1000 has 1000)")
 
     @classmethod
     def parse(cls, kind: str, corners: str, square_mm: float, marker_mm: float | None = None,
@@ -227,9 +248,17 @@ def _detect_charuco(board: Board, gray: np.ndarray, min_corners: int = 6):
 
 
 # ------------------------------------------------------------------- sources
+def missing_sources(sources: Sequence[str | Path]) -> list[str]:
+    """The sources that are neither a file nor a folder."""
+    return [str(s) for s in sources if not Path(s).exists()]
+
+
 def iter_images(sources: Sequence[str | Path], every_s: float = 0.5, max_video_frames: int = 400
                 ) -> Iterator[tuple[str, np.ndarray]]:
-    """(name, BGR image) of every image file, folder entry and sampled video frame."""
+    """(name, BGR image) of every image file, folder entry and sampled video frame.
+    Raises CalibrationError for an ``every_s`` that is not a positive number."""
+    if not (math.isfinite(every_s) and every_s > 0):
+        raise CalibrationError(f"--every-s must be a positive number of seconds, got {every_s}")
     for src in sources:
         p = Path(src)
         if p.is_dir():
@@ -350,10 +379,16 @@ def calibrate_intrinsics(sources: Sequence[str | Path], board: Board, name: str 
                          png: str | Path | None = None, every_s: float = 0.5, **kw) -> IntrinsicsResult:
     """Intrinsics of one camera from image files, folders or videos of a board.
 
-    Writes a PNG of the detections when ``png`` is given. Raises CalibrationError.
+    Writes a PNG of the detections when ``png`` is given. Raises CalibrationError (also
+    for a source that does not exist, or sources without a readable image).
     """
+    missing = missing_sources(sources)
+    if missing:
+        raise CalibrationError(f"no such file or folder: {', '.join(missing)}")
     dets, missed = detect_all(board, sources, progress=progress, every_s=every_s,
                               detect_max_side=detect_max_side)
+    if not dets and not missed:
+        raise CalibrationError(f"no readable image or video frame in {', '.join(map(str, sources))}")
     log.info("board found in %d of %d views", len(dets), len(dets) + len(missed))
     res = calibrate_from_detections(board, dets, name=name, k3=k3, **kw)
     res.rejected = [(m, "no board") for m in missed] + res.rejected
@@ -363,6 +398,15 @@ def calibrate_intrinsics(sources: Sequence[str | Path], board: Board, name: str 
 
 
 # ------------------------------------------------------------------------ PNG
+def image_out_problem(path: str | Path) -> str | None:
+    """Why OpenCV cannot write an image to ``path`` (its suffix), or None when it can."""
+    suffix = Path(path).suffix.lower()
+    if suffix in IMAGE_OUT_SUFFIXES and cv2.haveImageWriter(f"x{suffix}"):
+        return None
+    ok = [s for s in IMAGE_OUT_SUFFIXES if cv2.haveImageWriter(f"x{s}")]
+    return f"cannot write {suffix or 'suffix-less'} images; give a path ending in {', '.join(ok)}"
+
+
 def save_detections_png(board: Board, res: IntrinsicsResult, path: str | Path, cols: int = 6) -> Path:
     """A contact sheet of the kept views: detected corners (green), reprojections (red), RMS."""
     tiles = []
@@ -391,6 +435,9 @@ def save_detections_png(board: Board, res: IntrinsicsResult, path: str | Path, c
     rows = [np.hstack(tiles[i:i + cols]) for i in range(0, len(tiles), cols)]
     sheet = np.vstack(rows)
     p = Path(path)
+    why = image_out_problem(p)
+    if why:
+        raise CalibrationError(f"{p}: {why}")
     p.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(p), sheet):
         raise CalibrationError(f"cannot write {p}")

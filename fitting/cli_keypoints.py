@@ -3,10 +3,11 @@
 Runs perception (and lifting) on a video file or an image folder and writes
 
 * ``kp2d`` (T, 26, 2) pixels of the original (distorted) image (NaN: no person),
-* ``conf`` (T, 26), ``kp3d`` (T, 26, 3) camera-space metres (NaN: no person),
+* ``conf`` (T, 26) (0: missing, or not placed in 3D by the lifting), ``kp3d`` (T, 26, 3)
+  camera-space metres (NaN: no person),
 * ``timestamps_ns`` (T,), ``found`` (T,) bool, ``presence`` (T,), ``rel_depth`` (T, 26),
-* ``camera`` (name), ``K`` (3, 3) and ``size_wh`` of the camera model used,
-  ``keypoint_names`` (the Halpe-26 order).
+* ``camera`` (name), ``K`` (3, 3), ``dist`` and ``size_wh`` of the camera model used,
+  ``keypoint_names`` (the Halpe-26 order): ``mocapd fit`` takes the file as it is.
 
 Without ``--camera-calib`` the intrinsics come from ``--hfov`` (degrees).
 """
@@ -25,6 +26,8 @@ log = logging.getLogger(__name__)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from mocapd.calibration.cli import number_arg
+
     p.add_argument("input", help="video file or folder of images")
     p.add_argument("--out", required=True, help="output .npz")
     p.add_argument(
@@ -35,22 +38,36 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="camera name in the calibration (default: matches the input's name, else the first)",
     )
     p.add_argument(
-        "--hfov", type=float, default=70.0, help="horizontal FOV (deg) when no calibration is given"
+        "--hfov",
+        type=number_arg(float, 1, 179),  # the range the daemon config's hfov_deg allows
+        default=70.0,
+        help="horizontal FOV (deg, 1..179) when no calibration is given",
     )
     p.add_argument("--overlay", help="write a video with the skeleton drawn on each frame")
     p.add_argument(
         "--model", default="blazepose_full", help="shipped model name or .onnx/.toml path"
     )
     p.add_argument(
-        "--stature", type=float, default=1.70, help="assumed body height (m) for the metric scale"
+        "--stature",
+        type=number_arg(float, 0.5, 2.5),  # ModelConfig.stature_m's range
+        default=1.70,
+        help="assumed body height (m, 0.5..2.5) for the metric scale",
     )
-    p.add_argument("--threads", type=int, default=2, help="ONNX Runtime intra-op threads")
+    p.add_argument(
+        "--threads",
+        type=number_arg(int, 0, low_inclusive=True),
+        default=2,
+        help="ONNX Runtime intra-op threads (0 = runtime default)",
+    )
     p.add_argument("--detector", choices=["blazepose", "hog", "none"], default="blazepose")
     p.add_argument(
-        "--max-frames", type=int, default=0, help="stop after this many frames (0 = all)"
+        "--max-frames",
+        type=number_arg(int, 0, low_inclusive=True),
+        default=0,
+        help="stop after this many frames (0 = all)",
     )
     p.add_argument(
-        "--fps", type=float, default=30.0, help="image folders: frame rate for timestamps"
+        "--fps", type=number_arg(), default=30.0, help="image folders: frame rate for timestamps"
     )
 
 
@@ -182,7 +199,8 @@ def main(args) -> int:
         else:
             k3 = lift(kp, cam, scale_m=args.stature, depth_unit=det.depth_unit)
             rows["kp2d"].append(kp.uv_px)
-            rows["conf"].append(kp.conf)
+            # a keypoint the lifting could not place is missing (conf 0), as `mocapd fit` reads it
+            rows["conf"].append(np.where(np.isfinite(k3.xyz_m).all(-1), kp.conf, 0.0))
             rows["kp3d"].append(k3.xyz_m)
             rows["found"].append(True)
             rows["presence"].append(kp.presence)
@@ -218,6 +236,7 @@ def main(args) -> int:
         rel_depth=np.asarray(rows["rel_depth"], np.float64),
         camera=np.asarray(cam.name),
         K=cam.K,
+        dist=np.asarray(cam.dist, np.float64),
         size_wh=np.asarray(cam.size_wh),
         keypoint_names=np.asarray(HALPE_26),
     )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -200,6 +202,40 @@ def test_bad_files_raise_config_error(tmp_path):
         load_calibration(tmp_path / "missing.toml")
 
 
+@pytest.mark.parametrize("old,new,match", [
+    ("matrix = [ [ 1600.0", "matrix = [ [ 0.0", "fx must be .* > 0, got 0.0"),
+    ("matrix = [ [ 1600.0", "matrix = [ [ nan", "fx must be .* > 0, got nan"),
+    ("[ 0.0, 1601.6", "[ 0.0, -1601.6", "fy must be"),
+    ("532.7 ]", "inf ]", "cx must be finite"),
+    ("size = [ 1080, 1920 ]", "size = [ 0, 0 ]", r"size must be positive, got \[0, 0\]"),
+    ("distortions = [ -0.12", "distortions = [ nan", "distortions must be finite"),
+    ("translation = [ ", "translation = [ nan, 0, 0 ] #", "rotation and translation must be finite"),
+])
+def test_unusable_intrinsics_are_refused_on_read(tmp_path, old, new, match):
+    """fx = 0 or NaN loaded and gave all-NaN 3D keypoints; size [0, 0] a ZeroDivisionError later."""
+    text = dumps_toml(ring_rig(2))
+    assert old in text
+    (tmp_path / "bad.toml").write_text(text.replace(old, new, 1))
+    with pytest.raises(ConfigError, match=r"bad\.toml: \[cam_0\]: camera 'cam01': " + match):
+        load_calibration(tmp_path / "bad.toml")
+
+
+def test_camera_model_guards_fov_and_sizes():
+    with pytest.raises(ValueError, match="FOV"):
+        CameraModel.from_fov("c", (640, 480), 0.0)
+    for bad in (float("nan"), 180.0, -30.0, 200.0):
+        with pytest.raises(ValueError, match="FOV"):
+            CameraModel.from_fov("c", (640, 480), bad)
+    cam = CameraModel.from_fov("c", (640, 480), 60.0)
+    assert cam.intrinsics_problems() == []
+    with pytest.raises(ValueError, match="frame size must be positive"):
+        cam.for_image_size((0, 0))
+    zero = CameraModel("z", cam.K, cam.dist, (0, 0))
+    assert zero.intrinsics_problems() == ["size must be positive, got [0, 0]"]
+    with pytest.raises(ValueError, match="calibrated size must be positive"):
+        zero.for_image_size((640, 480))  # was a ZeroDivisionError
+
+
 def _qca_xml(cams_zup, subpix=64):
     """A Qualisys file written the way QTM does (the inverse of import_qca's conventions)."""
     out = ["<?xml version='1.0'?>", "<calibration><cameras>"]
@@ -238,6 +274,19 @@ def test_import_qca_rejects_garbage(tmp_path):
     p = tmp_path / "x.qca.txt"
     p.write_text("<calibration><cameras><camera serial='a'><transform r11='1'/></camera></cameras></calibration>")
     with pytest.raises(ConfigError, match="'a'"):
+        import_qca(p)
+
+
+def test_import_qca_binning_and_bad_focal(tmp_path):
+    cams = [c.transform_world(Z_UP_TO_Y_UP.T) for c in ring_rig(2, size=(1088, 1920))]
+    p = tmp_path / "rig.qca.txt"
+    p.write_text(_qca_xml(cams))
+    assert import_qca(p, binning_factor=2)["cam01"].size_wh == (544, 960)
+    for b in (0, -2):  # 0 was a ZeroDivisionError, -2 a negative size and K
+        with pytest.raises(ConfigError, match="binning factor must be an integer >= 1"):
+            import_qca(p, binning_factor=b)
+    p.write_text(_qca_xml(cams).replace('focalLengthU="', 'focalLengthU="-', 1))
+    with pytest.raises(ConfigError, match="camera 'cam01': fx must be"):
         import_qca(p)
 
 
@@ -303,3 +352,43 @@ def test_correct_swaps_undoes_one_views_left_right_exchange():
         uv[1, [a, b]] = uv[1, [b, a]]
     out, _, sw = correct_swaps(cams, uv, np.full((2, 26), 0.9), SWAP_GROUPS)
     assert not sw.any() and np.array_equal(out, uv)
+
+
+def _cli(capsys, *argv):
+    """(exit status, stderr) of ``mocapd ARGV``; argparse's exit counts as a status."""
+    from mocapd.daemon.cli import main
+
+    try:
+        rc = main(list(map(str, argv)))
+    except SystemExit as e:
+        rc = e.code
+    return rc, capsys.readouterr().err
+
+
+def test_cli_import_qca_refuses_bad_binning_and_out(tmp_path, capsys):
+    qca = tmp_path / "Calib.qca.txt"
+    qca.write_text(_qca_xml([c.transform_world(Z_UP_TO_Y_UP.T) for c in ring_rig(2, size=(1088, 1920))]))
+    original = qca.read_bytes()
+    config = tmp_path / "mocapd.toml"
+    config.write_text('[daemon]\nname = "rig"\n\n[[cameras]]\nname = "cam01"\n')
+    xml_as_toml = tmp_path / "other.toml"
+    xml_as_toml.write_bytes(original)
+    for argv, match in [
+        (["--binning", "0"], "argument --binning: must be an integer >= 1, got '0'"),
+        (["--binning", "-2"], "argument --binning: must be an integer >= 1"),
+        (["--out", qca], r"--out .*Calib\.qca\.txt: calibrations are written as TOML"),
+        (["--out", config], r"--out .*mocapd\.toml: exists and is a TOML file without a camera table "
+                            r"\(keys: daemon, cameras\).*refusing to overwrite"),
+        (["--out", xml_as_toml], r"other\.toml: exists and is an XML file.*refusing to overwrite"),
+    ]:
+        args = ["calibrate", "import-qca", qca, *argv] + ([] if "--out" in argv else ["--out", tmp_path / "c.toml"])
+        rc, err = _cli(capsys, *args)
+        assert rc == 2 and "Traceback" not in err, (argv, err)
+        assert re.search(match, err.strip().splitlines()[-1]), (argv, err)
+    assert qca.read_bytes() == original and xml_as_toml.read_bytes() == original
+    assert config.read_text().startswith("[daemon]") and not (tmp_path / "c.toml").exists()
+    # an existing calibration TOML is replaced, as before
+    out = tmp_path / "calib.toml"
+    save_calibration(ring_rig(1), out)
+    assert _cli(capsys, "calibrate", "import-qca", qca, "--binning", "2", "--out", out)[0] == 0
+    assert load_calibration(out)["cam02"].size_wh == (544, 960)

@@ -8,7 +8,7 @@ import pytest
 
 from mocapd.calibration.camera import CameraModel
 from mocapd.calibration.extrinsics import _T, _inv, calibrate_extrinsics, rotvec_to_rotmat
-from mocapd.calibration.formats import load_calibration, save_calibration
+from mocapd.calibration.formats import load_calibration, read_calibration, save_calibration
 from mocapd.calibration.intrinsics import Board, BoardDetection, CalibrationError
 
 BASE = CameraModel("x", [[900.0, 0, 640], [0, 900, 360], [0, 0, 1]], [-0.1, 0.05, 0.001, -0.001, 0], (1280, 720))
@@ -94,11 +94,8 @@ def test_disconnected_camera_is_an_error():
         calibrate_extrinsics(board, {n: CameraModel(n, c.K, c.dist, c.size_wh) for n, c in cams.items()}, dets)
 
 
-@pytest.mark.parametrize("kind,corners", [("charuco", (6, 4)), ("checkerboard", (4, 7))])
-def test_cli_extrinsics_on_rendered_images(tmp_path, kind, corners):
-    """Three cameras in an arc see a board in 6 poses; the CLI writes their poses."""
-    from mocapd.daemon.cli import main
-
+def rendered_rig(tmp_path, kind, corners):
+    """Three cameras in an arc see a board in 6 poses: (cameras, --camera arguments, intrinsics TOML)."""
     K = np.array([[600.0, 0, 319.5], [0, 600, 239.5], [0, 0, 1]])
     cams = {f"c{i}": CameraModel(f"c{i}", K, np.zeros(5), (640, 480)).look_at(
         [1.2 * np.sin(a), 0.0, -1.2 * np.cos(a)], [0, 0, 0]) for i, a in enumerate(np.radians([-35, 0, 35]))}
@@ -117,6 +114,15 @@ def test_cli_extrinsics_on_rendered_images(tmp_path, kind, corners):
             cv2.imwrite(str(tmp_path / n / f"{f:02d}.png"), board.render_view(c, R, t, px_per_square=60))
     intr = tmp_path / "intr.toml"
     save_calibration({n: CameraModel(n, c.K, c.dist, c.size_wh) for n, c in cams.items()}, intr)
+    return cams, args, intr
+
+
+@pytest.mark.parametrize("kind,corners", [("charuco", (6, 4)), ("checkerboard", (4, 7))])
+def test_cli_extrinsics_on_rendered_images(tmp_path, kind, corners):
+    """Three cameras in an arc see a board in 6 poses; the CLI writes their poses."""
+    from mocapd.daemon.cli import main
+
+    cams, args, intr = rendered_rig(tmp_path, kind, corners)
     out = tmp_path / "rig.toml"
     rc = main(["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", kind,
                "--corners", "{}x{}".format(*corners), "--square-mm", "50", "--out", str(out), "--no-progress"])
@@ -124,3 +130,48 @@ def test_cli_extrinsics_on_rendered_images(tmp_path, kind, corners):
     got = load_calibration(out)
     for n, (mm, deg) in relative_errors(cams, got).items():
         assert mm < 15 and deg < 0.5, (n, mm, deg)
+
+
+def test_cli_extrinsics_never_mixes_world_frames(tmp_path, capsys):
+    """Solving c0, c1 of a three-camera file wrote c2 with its pose from another world frame."""
+    from mocapd.daemon.cli import main
+
+    cams, args, _ = rendered_rig(tmp_path, "charuco", (6, 4))
+    intr = tmp_path / "qualisys.toml"  # every camera posed, in another world frame
+    save_calibration({n: c.transform_world(np.eye(3), [5.0, 0.0, 0.0]) for n, c in cams.items()}, intr)
+    before = intr.read_bytes()
+    common = ["calibrate", "extrinsics", "--intrinsics", str(intr), *args[:6], "--board", "charuco",
+              "--corners", "6x4", "--square-mm", "50", "--out", str(intr), "--no-progress"]
+    assert main(common) == 2
+    err = capsys.readouterr().err
+    assert "c2 of" in err and "another world frame" in err and "--only-given" in err
+    assert intr.read_bytes() == before
+    assert main([*common, "--only-given"]) == 0
+    got, meta = read_calibration(intr)
+    assert list(got) == ["c0", "c1"] and meta["world"].startswith("board at frame")
+    cap = capsys.readouterr()
+    assert "left out c2" in cap.out and "WARNING mocapd.calibration.cli: left out c2" in cap.err
+    for n, (mm, deg) in relative_errors({n: cams[n] for n in got}, got).items():
+        assert mm < 15 and deg < 0.5, (n, mm, deg)
+
+
+def test_cli_extrinsics_refuses_bad_out_and_sources(tmp_path, capsys):
+    from mocapd.daemon.cli import main
+
+    intr = tmp_path / "intr.toml"
+    save_calibration({n: CameraModel(n, BASE.K, BASE.dist, BASE.size_wh) for n in ("a", "b")}, intr)
+    qca = tmp_path / "Calib.qca.txt"
+    qca.write_text("<calibration/>\n")
+    (tmp_path / "a").mkdir()
+    base = ["calibrate", "extrinsics", "--intrinsics", str(intr), "--board", "charuco", "--corners", "6x4"]
+    for argv, match in [
+        (["--camera", "a", str(tmp_path / "a"), "--camera", "b", str(tmp_path / "a"), "--out", str(qca)],
+         "calibrations are written as TOML"),
+        (["--camera", "a", str(tmp_path / "a"), "--camera", "b", str(tmp_path / "nope"), "--out", str(intr)],
+         "--camera b: no such file or folder"),
+        (["--camera", "a", str(tmp_path / "a"), "--camera", "a", str(tmp_path / "a"), "--out", str(intr)],
+         "--camera a: given twice"),
+    ]:
+        assert main(base + argv) == 2
+        assert match in capsys.readouterr().err
+    assert qca.read_text() == "<calibration/>\n"

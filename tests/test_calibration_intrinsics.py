@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import cv2
 import numpy as np
 import pytest
@@ -15,6 +17,7 @@ from mocapd.calibration.intrinsics import (
     calibrate_from_detections,
     calibrate_intrinsics,
     detect_board,
+    iter_images,
 )
 
 TRUE = CameraModel("true", [[700.0, 0, 395.0], [0, 703.0, 304.0], [0, 0, 1]], np.zeros(5), (800, 600))
@@ -134,3 +137,67 @@ def test_checkerboard_corner_order_is_the_same_from_any_side():
         d = detect_board(board, board.render_view(TRUE, R, t))
         assert d is not None
         assert np.abs(TRUE.project(obj[d.ids] @ R.T + t) - d.uv).max() < 1.0, np.degrees(ang)
+
+
+def _cli(capsys, *argv):
+    """(exit status, last stderr line) of ``mocapd ARGV``; argparse's exit counts as a status."""
+    from mocapd.daemon.cli import main
+
+    try:
+        rc = main([str(a) for a in argv])
+    except SystemExit as e:
+        rc = e.code
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    return rc, (err.strip().splitlines() or [""])[-1]
+
+
+@pytest.mark.parametrize("argv,match", [
+    (["--out", "board.xyz"], r"--out board\.xyz: cannot write \.xyz images; give a path ending in \.png"),
+    (["--board", "charuco", "--corners", "60x40"], "needs 1250 markers, DICT_4X4_50 has 50"),
+    (["--board", "charuco", "--marker-mm", "50", "--square-mm", "40"], "--marker-mm must be positive and smaller"),
+    (["--board", "charuco", "--dictionary", "DICT_NOPE"], "unknown ArUco dictionary 'DICT_NOPE'"),
+    (["--px-per-square", "0"], "argument --px-per-square: must be an integer > 0, got '0'"),
+    (["--square-mm", "nan"], "argument --square-mm: must be a number > 0, got 'nan'"),
+])
+def test_cli_board_refuses_bad_options(tmp_path, capsys, monkeypatch, argv, match):
+    """Each was a cv2.error, an OpenCV assertion, a SystemError or a blank board."""
+    monkeypatch.chdir(tmp_path)
+    args = ["calibrate", "board", *argv] + ([] if "--out" in argv else ["--out", "board.png"])
+    rc, err = _cli(capsys, *args)
+    assert rc == 2 and re.search(match, err), err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_intrinsics_refuses_bad_inputs_before_work(tmp_path, capsys):
+    board_dir = tmp_path / "cam01"
+    board_dir.mkdir()
+    qca = tmp_path / "Calib.qca.txt"
+    qca.write_text("<calibration><cameras/></calibration>\n")
+    xml_named_toml = tmp_path / "rig.toml"
+    xml_named_toml.write_text("<calibration><cameras/></calibration>\n")
+    before = {p: p.read_bytes() for p in (qca, xml_named_toml)}
+    out = tmp_path / "calib.toml"
+    for argv, match in [
+        ([tmp_path / "nope.jpg", "--out", out], r"no such file or folder: .*nope\.jpg"),
+        ([board_dir, "--out", qca], r"--out .*Calib\.qca\.txt: calibrations are written as TOML"),
+        ([board_dir, "--out", xml_named_toml], r"rig\.toml: exists and is an XML file .*refusing to overwrite"),
+        ([board_dir, "--out", out, "--every-s", "nan"], "argument --every-s: must be a number > 0, got 'nan'"),
+        ([board_dir, "--out", out, "--png", tmp_path / "sheet.xyz"], r"--png .*sheet\.xyz: cannot write \.xyz"),
+        ([board_dir, "--out", out], f"no readable image or video frame in {board_dir}"),
+    ]:
+        rc, err = _cli(capsys, "calibrate", "intrinsics", *argv, "--no-progress")
+        assert rc == 2 and re.search(match, err), (argv, err)
+    assert {p: p.read_bytes() for p in before} == before and not out.exists()
+
+
+def test_board_checks_its_own_values():
+    with pytest.raises(ValueError, match="square size"):
+        Board("checkerboard", (4, 7), float("nan"))
+    with pytest.raises(ValueError, match="marker"):
+        Board("charuco", (6, 4), 0.04, 0.0)
+    with pytest.raises(ValueError, match="markers"):
+        Board("charuco", (10, 9), 0.04)  # 55 markers > 50
+    assert Board("charuco", (10, 9), 0.04, dictionary="DICT_4X4_100").charuco_board() is not None
+    with pytest.raises(CalibrationError, match="--every-s"):
+        next(iter_images(["x.png"], every_s=float("nan")))

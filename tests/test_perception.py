@@ -415,6 +415,29 @@ def test_keypoints_verb_adapts_the_calibration_to_the_frame_size(tmp_path):
         _camera_model(args, "cam01", (640, 640))
 
 
+@pytest.mark.parametrize("option,value,rule", [
+    ("--hfov", "0", "a number between 1 and 179"),  # K = inf: all-NaN kp3d with found = True
+    ("--hfov", "nan", "a number between 1 and 179"),
+    ("--hfov", "200", "a number between 1 and 179"),  # a negative focal length
+    ("--hfov", "-30", "a number between 1 and 179"),
+    ("--stature", "0", "a number between 0.5 and 2.5"),  # was a pydantic traceback
+    ("--threads", "-1", "an integer >= 0"),  # was a pydantic traceback
+    ("--fps", "0", "a number > 0"),  # ZeroDivisionError
+    ("--fps", "-5", "a number > 0"),  # negative timestamps
+    ("--max-frames", "-1", "an integer >= 0"),  # read no frames
+])
+def test_keypoints_verb_refuses_bad_option_values(tmp_path, capsys, option, value, rule):
+    from mocapd.daemon.cli import main
+
+    (tmp_path / "imgs").mkdir()
+    with pytest.raises(SystemExit) as e:
+        main(["keypoints", str(tmp_path / "imgs"), "--out", str(tmp_path / "k.npz"), option, value])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert e.value.code == 2 and err == f"mocapd keypoints: error: argument {option}: must be {rule}" + (
+        "" if "between" not in rule else " (exclusive)") + f", got {value!r}"
+    assert not (tmp_path / "k.npz").exists()
+
+
 def test_unloadable_detector_model_is_a_model_error(tmp_path):
     from mocapd.fitting.detector import BlazePoseDetector
 

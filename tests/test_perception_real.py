@@ -234,6 +234,16 @@ def test_keypoints_verb_writes_the_npz_and_overlay(pose2sim_demo, tmp_path):
     cap = cv2.VideoCapture(str(ov))
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 8
     cap.release()
+    # the file goes into `mocapd fit` as it is (the camera's distortion with it), and so does
+    # one where the person is gone for a frame (NaN keypoints, conf 0)
+    assert z["dist"].shape == (5,) and np.abs(z["dist"]).max() > 0
+    gone = {k: z[k] for k in z.files}
+    gone["kp3d"][3], gone["kp2d"][3], gone["conf"][3] = np.nan, np.nan, 0.0
+    np.savez(tmp_path / "gone.npz", **gone)
+    for name in ("kp.npz", "gone.npz"):
+        assert main(["fit", str(tmp_path / name), "--out", str(tmp_path / f"fit-{name}"), "--iters", "3"]) == 0
+        f = np.load(tmp_path / f"fit-{name}")
+        assert np.isfinite(f["poses"]).all() and f["poses"].shape == (8, 72)
 
 
 def test_hog_fallback_finds_the_person(pose2sim_demo):
