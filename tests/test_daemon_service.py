@@ -165,6 +165,27 @@ def test_daemon_notify_messages_ready_watchdog_status_stopping(tmp_path):
     assert lis.msgs[-1][1].startswith("STOPPING=1")
 
 
+def _run_with(svc, script, caplog) -> None:
+    """Run the daemon in this thread (signals are real) while ``script`` drives it from
+    another; errors logged meanwhile go to caplog."""
+    t = in_thread(script)
+    try:
+        with caplog.at_level("ERROR"):
+            assert svc.run() == 0
+    finally:
+        t.join(5)
+
+
+def _refused_reload_runs_on(svc, cfg: Path, added: str) -> bool:
+    """Append ``added`` to the config, SIGHUP, wait for the refusal (the first one); True
+    when poses still flow afterwards."""
+    cfg.write_text(cfg.read_text() + added)
+    kill(signal.SIGHUP)
+    assert wait_until(lambda: svc.reload_failures == 1, 5)
+    n = svc.pipeline.published
+    return wait_until(lambda: svc.pipeline.published > n + 5, 3)
+
+
 def test_sighup_reloads_a_good_config_and_keeps_the_old_on_a_bad_one(tmp_path, caplog):
     sock = str(tmp_path / "n.sock")
     lis = NotifyListener(sock)
@@ -182,20 +203,13 @@ def test_sighup_reloads_a_good_config_and_keeps_the_old_on_a_bad_one(tmp_path, c
         assert wait_until(lambda: svc.reloads == 1, 5)
         seen["lost"] = svc.cfg.filter.lost_after_s
         assert wait_until(lambda: sum("READY=1" in m for _, m in lis.msgs) >= 2, 5)
-        cfg.write_text(cfg.read_text() + "\n[fitting]\nitres = 3\n")
-        kill(signal.SIGHUP)
-        assert wait_until(lambda: svc.reload_failures == 1, 5)
-        n = svc.pipeline.published
-        seen["still_running"] = wait_until(lambda: svc.pipeline.published > n + 5, 3)
+        seen["still_running"] = _refused_reload_runs_on(svc, cfg, "\n[fitting]\nitres = 3\n")
         seen["lost_after_bad"] = svc.cfg.filter.lost_after_s
         kill(signal.SIGTERM)
 
-    t = in_thread(script)
     try:
-        with caplog.at_level("ERROR"):
-            assert svc.run() == 0
+        _run_with(svc, script, caplog)
     finally:
-        t.join(5)
         lis.close()
     assert seen == {"lost": 0.25, "still_running": True, "lost_after_bad": 0.25}
     lines = lis.lines()
@@ -225,20 +239,11 @@ def test_a_reload_whose_build_fails_unexpectedly_keeps_the_daemon_running(tmp_pa
     def script():
         assert svc.started.wait(5)
         assert wait_until(lambda: len(sink.received) > 5)
-        cfg.write_text(cfg.read_text() + '\n[[outputs]]\nkind = "vmc"\n')
-        kill(signal.SIGHUP)
-        assert wait_until(lambda: svc.reload_failures == 1, 5)
-        n = svc.pipeline.published
-        seen["still_running"] = wait_until(lambda: svc.pipeline.published > n + 5, 3)
+        seen["still_running"] = _refused_reload_runs_on(svc, cfg, '\n[[outputs]]\nkind = "vmc"\n')
         seen["outputs"] = [o.kind for o in svc.cfg.outputs]
         kill(signal.SIGTERM)
 
-    t = in_thread(script)
-    try:
-        with caplog.at_level("ERROR"):
-            assert svc.run() == 0
-    finally:
-        t.join(5)
+    _run_with(svc, script, caplog)
     assert seen == {"still_running": True, "outputs": []}
     assert "ZeroDivisionError" in caplog.text and svc.reloads == 0
 
