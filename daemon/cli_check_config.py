@@ -1,4 +1,8 @@
-"""``mocapd check-config FILE``: print "ok" or every problem with file:line: key: message."""
+"""``mocapd check-config FILE``: print "ok" or every problem with file:line: key: message.
+
+It checks what :func:`~mocapd.daemon.config.load_config` checks (what ``mocapd run``
+refuses at start-up: fields, rules across keys, the files the config names, the
+outputs' drivers) and what only ``mocapd run`` needs: at least one camera."""
 
 from __future__ import annotations
 
@@ -16,7 +20,10 @@ def main(args) -> int:
     bad = 0
     for f in args.file:
         try:
-            load_config(f)
+            cfg = load_config(f)
+            if not cfg.cameras:  # mocapd run refuses it (service.Service.start)
+                raise ConfigError(f"{f}: 1 problem(s) in config",
+                                  [(f, None, "cameras", "at least one [[cameras]] entry is needed to run")])
         except ConfigError as e:
             bad += 1
             if e.problems:

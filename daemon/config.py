@@ -18,13 +18,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from mocapd.daemon.errors import ConfigError, ModelError
+from mocapd.daemon.errors import ConfigError, MocapError, ModelError
 
 
 class Section(BaseModel):
-    """Base of every config model: unknown keys are errors, values are frozen."""
+    """Base of every config model: unknown keys are errors, values are frozen, and no
+    float may be NaN or infinite (TOML spells them ``nan`` / ``inf``; no key means them)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------- cameras
@@ -124,6 +125,19 @@ SERIAL_KINDS = ("maestro", "dynamixel", "ssc32")
 CAN_KINDS = ("odrive", "cubemars", "dbc")
 
 
+_PosFloat = Annotated[float, Field(gt=0)]
+
+#: the channel ``index`` each hardware kind can put on its wire (inclusive); dbc: no limit
+#: (the index only tells channels apart, the DBC message carries the signals)
+CHANNEL_INDEX_RANGE: dict[str, tuple[int, int, str]] = {
+    "maestro": (0, 127, "Maestro channel (a 7-bit data byte; boards have 6 to 24 channels)"),
+    "ssc32": (0, 31, "SSC-32 channel"),
+    "dynamixel": (0, 252, "Dynamixel id (253 is reserved, 254 the broadcast id)"),
+    "odrive": (0, 63, "ODrive CAN Simple node id (6 bits)"),
+    "cubemars": (0, 0x7FF, "CubeMars motor id (the 11-bit standard CAN id)"),
+}
+
+
 class ChannelConfig(Section):
     """One output channel of a hardware rig: an SMPL joint angle → a command.
 
@@ -140,7 +154,7 @@ class ChannelConfig(Section):
         "euler_order), twist (about axis) / swing_* (component of the swing rotation vector, twist axis = axis), "
         "axis (rotation vector projected on axis)",
     )
-    euler_order: str = Field("xyz", pattern="^[xyz]{3}$", description="axis order for euler_* angles")
+    euler_order: str = Field("xyz", pattern="^(xyz|xzy|yxz|yzx|zxy|zyx)$", description="axis order for euler_* angles")
     axis: tuple[float, float, float] = Field((1.0, 0.0, 0.0), description="twist axis (twist, swing_*) or the single axis (axis)")
     unit: ChannelUnit = Field("deg", description="command unit: us (servo pulse), deg, rad, turns (motor turns)")
     sign: Literal[-1, 1] = Field(1, description="+1 or -1")
@@ -177,7 +191,8 @@ class ChannelConfig(Section):
 
 
 class OutputConfig(Section):
-    """One sink (``[[outputs]]``); which keys apply depends on ``kind``.
+    """One sink (``[[outputs]]``); which keys apply depends on ``kind`` (:data:`OUTPUT_KEYS`:
+    a config file that gives another kind's key is refused at load).
 
     Every hardware sink (maestro, dynamixel, ssc32, odrive, cubemars, dbc) runs
     through the safety layer; no key turns it off (the keys below only tune it,
@@ -214,7 +229,7 @@ class OutputConfig(Section):
     group_time_ms: int | None = Field(None, gt=0, description="ssc32: T of each group move (default: one command period)")
     mit_kp: float = Field(20.0, ge=0, description="cubemars: position gain kp of the MIT command")
     mit_kd: float = Field(1.0, ge=0, description="cubemars: damping kd of the MIT command")
-    mit_ranges: tuple[float, float, float, float, float] = Field(
+    mit_ranges: tuple[_PosFloat, _PosFloat, _PosFloat, _PosFloat, _PosFloat] = Field(
         (12.5, 50.0, 25.0, 500.0, 5.0),
         description="cubemars: firmware ranges p_max rad, v_max rad/s, t_max N m, kp_max, kd_max (AK70-10)")
     heartbeat_timeout_s: float = Field(
@@ -268,6 +283,28 @@ class OutputConfig(Section):
     @property
     def sink_name(self) -> str:
         return self.name or self.kind
+
+
+# Which ``[[outputs]]`` keys each kind reads (its driver / sink); any other key is refused at load,
+# naming the key and the kind. A new key or kind is added here and to OutputConfig.
+_HW_KEYS = ("port", "baudrate", "channels", "queue", "rate_hz", "hold_s", "watchdog_s", "ramp_s",
+            "ease_fraction", "estop_input", "estop_input_mode")
+_CAN_KEYS = _HW_KEYS + ("interface",)
+OUTPUT_KEYS: dict[str, tuple[str, ...]] = {
+    "maestro": _HW_KEYS + ("protocol", "device_number"),
+    "ssc32": _HW_KEYS + ("group_time_ms",),
+    "dynamixel": _HW_KEYS + ("goal_address", "torque_address", "profile_velocity_address", "counts_per_turn",
+                             "status_period_s", "status_timeout_ms", "status_misses", "hardware_error_address"),
+    "odrive": _CAN_KEYS + ("heartbeat_timeout_s",),
+    "cubemars": _CAN_KEYS + ("mit_kp", "mit_kd", "mit_ranges"),
+    "dbc": _CAN_KEYS + ("dbc", "message", "static_signals"),
+    "vmc": ("queue", "host", "udp_port"),
+    "websocket": ("queue", "host", "tcp_port", "token"),
+    "bvh": ("queue", "path", "fps"),
+    "amass": ("queue", "path", "fps", "gender"),
+    "recorder": (),  # a placeholder: the daemon's recorder is configured by [recording]
+}
+OUTPUT_COMMON_KEYS = ("kind", "name", "enabled")
 
 
 # ------------------------------------------------------------------- recording
@@ -474,92 +511,285 @@ def _describe(err: dict) -> str:
     return msg
 
 
-def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None = None) -> Config:
-    """Validate an already-parsed config dict; raise ConfigError naming every problem."""
+Problem = tuple[str, int | None, str, str]
+
+
+def _dotted(loc: tuple) -> str:
+    return ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in loc).replace(".[", "[")
+
+
+class _Problems:
+    """The problems of one config, each ``(file, line, dotted key, message)``."""
+
+    def __init__(self, file: str, text: str | None) -> None:
+        self.file = file
+        self.items: list[Problem] = []
+        self._lines = key_lines(text) if text else {}
+
+    def add(self, loc: tuple, msg: str) -> None:
+        self.items.append((self.file, _line_for(loc, self._lines), _dotted(loc), msg))
+
+
+def _valid(model: type[Section], raw: Any) -> Any:
+    """``raw`` validated as ``model`` on its own, or None (its errors are reported from the
+    whole config): the later checks run on every part that is valid, whatever the others."""
+    try:
+        return model.model_validate(raw if raw is not None else {})
+    except ValidationError:
+        return None
+
+
+def _entries(data: dict, key: str) -> list[dict]:
+    v = data.get(key, [])
+    return [e if isinstance(e, dict) else {} for e in v] if isinstance(v, list) else []
+
+
+def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None = None, *,
+                  check_files: bool | None = None, user_keys: bool = False) -> Config:
+    """Validate an already-parsed config dict; raise ConfigError naming every problem.
+
+    All checks run in one pass and their problems are reported together: the fields
+    (pydantic), then, on every section and list entry that is valid on its own, the rules
+    across keys (:func:`_check_cameras`, :func:`_check_outputs`) and the paths
+    (``model.path`` and ``fitting.body`` always). ``check_files`` (default: when ``file``
+    is an existing file, whose folder relative paths resolve against) also checks what
+    the config names on disk, as ``mocapd run`` would use it: camera files,
+    ``rig.calibration`` (read), ``recording.dir`` (when recording), DBC files, and builds
+    each enabled hardware output's driver. ``user_keys``: ``data`` holds only the keys a
+    person wrote (a parsed file, :func:`load_config`), so an ``[[outputs]]`` key that its
+    kind does not use is refused (a dict dumped from a Config holds every key)."""
+    probs = _Problems(file, text)
+    cfg = None
     try:
         cfg = Config.model_validate(data)
     except ValidationError as e:
-        lines = key_lines(text) if text else {}
-        problems = []
         for err in e.errors():
-            loc = tuple(err["loc"])
-            dotted = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in loc).replace(".[", "[")
-            problems.append((file, _line_for(loc, lines), dotted, _describe(err)))
-        raise ConfigError(f"{file}: {len(problems)} problem(s) in config", problems) from None
-    _check_cross(cfg, file, text)
-    cfg = cfg.model_copy(update={"source": file})
-    cfg = cfg.model_copy(update={"cameras": _resolve_camera_paths(cfg)})
-    cfg = _resolve_body_path(cfg, file, text)
-    return _resolve_model_path(cfg, file, text)
+            probs.add(tuple(err["loc"]), _describe(err))
+    if check_files is None:
+        check_files = Path(file).is_file()
+    base = Config(source=file)
+    cams = _check_cameras(data, base, probs, check_files)
+    model_path = _check_model_path(_valid(ModelConfig, data.get("model")), base, probs)
+    body = _check_body(_valid(FittingConfig, data.get("fitting")), base, probs)
+    if check_files:
+        _check_rig(_valid(RigConfig, data.get("rig")), base, probs)
+        _check_recording(_valid(RecordingConfig, data.get("recording")), base, probs)
+    outs = _check_outputs(data, base, probs, check_files, user_keys)
+    if probs.items or cfg is None:
+        items = sorted(probs.items, key=lambda p: (p[1] is None, p[1] or 0))
+        raise ConfigError(f"{file}: {len(items)} problem(s) in config", items)
+    refine_body = cfg.refine.body if cfg.refine.body == "open" else str(_resolve(base, cfg.refine.body))
+    return cfg.model_copy(update={
+        "source": file, "cameras": cams, "outputs": outs,
+        "model": cfg.model.model_copy(update={"path": model_path}),
+        "fitting": cfg.fitting.model_copy(update={"body": body}),
+        "refine": cfg.refine.model_copy(update={"body": refine_body})})
 
 
-def _path_problem(file: str, text: str | None, loc: tuple, msg: str) -> ConfigError:
-    line = _line_for(loc, key_lines(text) if text else {})
-    return ConfigError(f"{file}: 1 problem(s) in config", [(file, line, ".".join(loc), msg)])
+def _resolve(base: Config, p: str) -> Path:
+    """A path of the config (relative to the config file's folder; see Config.resolve_path);
+    without a config file, as given (relative to the working directory)."""
+    return base.resolve_path(p) if Path(base.source or "").is_file() else Path(p).expanduser()
 
 
-def _resolve_model_path(cfg: Config, file: str, text: str | None) -> Config:
+def _check_model_path(m: ModelConfig | None, base: Config, probs: _Problems) -> str:
     """``model.path``: a shipped model's name, or a path (relative to the config file's
     folder) to an .onnx with its .toml spec beside it, or to the spec; refused at load when
-    no spec is found, naming the key."""
+    no spec is found, naming the key. Returns the path to use."""
     from mocapd.fitting.onnx_runtime import resolve_model_path
 
-    p = cfg.model.path
+    if m is None:
+        return ""
+    p = m.path
     is_path = Path(p).suffix in (".onnx", ".toml") or "/" in p or "\\" in p
-    q = (cfg.resolve_path(p) if Path(file).is_file() else Path(p).expanduser()) if is_path else Path(p)
+    q = _resolve(base, p) if is_path else Path(p)
     try:
         resolve_model_path(q)
     except ModelError as e:
-        raise _path_problem(file, text, ("model", "path"), str(e)) from None
-    return cfg.model_copy(update={"model": cfg.model.model_copy(update={"path": str(q)})}) if is_path else cfg
+        probs.add(("model", "path"), str(e))
+    return str(q) if is_path else p
 
 
-def _resolve_body_path(cfg: Config, file: str, text: str | None) -> Config:
-    """``fitting.body`` and ``refine.body``: a path is relative to the config file's folder.
-    ``fitting.body`` must exist (a missing body model is refused at start-up, naming the key,
-    not when the fitter starts); ``refine.body`` is checked when a refine job is to run
-    (``mocapd refine status`` still shows the queue of such a config)."""
-    def resolve(body: str) -> str:
-        if body == "open":
-            return body
-        return str(cfg.resolve_path(body) if Path(file).is_file() else Path(body).expanduser())
-
-    fb, rb = resolve(cfg.fitting.body), resolve(cfg.refine.body)
-    if fb != "open" and not Path(fb).is_file():
-        raise _path_problem(file, text, ("fitting", "body"),
-                            f'body model file not found: {fb} ("open" = the shipped body)')  # fmt: skip
-    return cfg.model_copy(update={"fitting": cfg.fitting.model_copy(update={"body": fb}),
-                                  "refine": cfg.refine.model_copy(update={"body": rb})})
+def _check_body(f: FittingConfig | None, base: Config, probs: _Problems) -> str:
+    """``fitting.body`` (relative to the config file's folder) must exist: a missing body
+    model is refused at start-up, naming the key, not when the fitter starts. ``refine.body``
+    is checked when a refine job is to run (``mocapd refine status`` still shows the queue of
+    such a config). Returns the path to use."""
+    if f is None or f.body == "open":
+        return "open"
+    fb = str(_resolve(base, f.body))
+    if not Path(fb).is_file():
+        probs.add(("fitting", "body"), f'body model file not found: {fb} ("open" = the shipped body)')
+    return fb
 
 
-def _resolve_camera_paths(cfg: Config) -> list[CameraConfig]:
-    """Camera files (video, image folder, MCAP, synthetic body file) relative to the
-    config file's folder, like every other path in a config."""
-    if not cfg.source or not Path(cfg.source).is_file():
-        return cfg.cameras
-    out = []
-    for c in cfg.cameras:
-        if c.path and not (c.kind == "synthetic" and c.path in ("open", "toy")):
-            c = c.model_copy(update={"path": str(cfg.resolve_path(c.path))})
+def _check_rig(r: RigConfig | None, base: Config, probs: _Problems) -> None:
+    """``rig.calibration`` is read now, as the pipeline reads it at start."""
+    if r is None or r.calibration is None:
+        return
+    from mocapd.calibration.formats import load_calibration
+
+    try:
+        load_calibration(_resolve(base, r.calibration))
+    except (MocapError, OSError, ValueError, KeyError, TypeError, IndexError) as e:
+        probs.add(("rig", "calibration"), str(e))
+
+
+def _dir_problem(d: Path) -> str | None:
+    """Why new files cannot be written into folder ``d`` (made when missing), or None.
+
+    Tried, not guessed from permission bits (root passes those, /proc still refuses):
+    an empty folder is made and removed in ``d`` or, when ``d`` does not exist yet, in
+    its nearest existing parent."""
+    import os
+    import tempfile
+
+    p = d
+    try:
+        while not p.exists() and p.parent != p:
+            p = p.parent
+        if not p.is_dir():
+            return f"cannot make folder {d}: {p} is not a folder"
+        os.rmdir(tempfile.mkdtemp(prefix=".mocapd-check-", dir=p))
+    except OSError as e:
+        return f"cannot make or write folder {d}: {p}: {e.strerror or e}"
+    return None
+
+
+def _check_recording(r: RecordingConfig | None, base: Config, probs: _Problems) -> None:
+    if r is not None and r.enabled and (why := _dir_problem(_resolve(base, r.dir))):
+        probs.add(("recording", "dir"), why)
+
+
+#: camera kinds that read a path, and what it must be
+_CAMERA_FILES = {"video": "video file", "mcap": "recording", "images": "image folder"}
+
+
+def _check_cameras(data: dict, base: Config, probs: _Problems, check_files: bool) -> list[CameraConfig]:
+    """Unique names, file kinds have a path, and (``check_files``) the file is there: a
+    missing one would be retried as a device fault forever. Returns the cameras with their
+    files resolved against the config file's folder (video, image folder, MCAP, synthetic
+    body file; not ``"open"`` / ``"toy"``)."""
+    out, seen = [], {}
+    for i, raw in enumerate(_entries(data, "cameras")):
+        c = _valid(CameraConfig, raw)
+        if c is None:
+            continue
+        if c.name in seen:
+            probs.add(("cameras", i, "name"), f"duplicate camera name {c.name!r} (also cameras[{seen[c.name]}])")
+        seen.setdefault(c.name, i)
+        if c.kind in _CAMERA_FILES and not c.path:
+            probs.add(("cameras", i), f"a {c.kind} camera needs a path")
+        if c.path and not (c.kind == "synthetic" and c.path in ("open", "toy")) and Path(base.source or "").is_file():
+            c = c.model_copy(update={"path": str(base.resolve_path(c.path))})
         out.append(c)
+        if check_files and c.path and (why := _camera_file_problem(c)):
+            probs.add(("cameras", i, "path"), why)
     return out
 
 
-def _check_cross(cfg: Config, file: str, text: str | None) -> None:
-    """Rules that span keys: unique camera names, etc."""
-    lines = key_lines(text) if text else {}
-    problems = []
-    seen: dict[str, int] = {}
-    for i, c in enumerate(cfg.cameras):
-        if c.name in seen:
-            problems.append((file, _line_for(("cameras", i, "name"), lines), f"cameras[{i}].name",
-                             f"duplicate camera name {c.name!r} (also cameras[{seen[c.name]}])"))
-        seen[c.name] = i
-        if c.kind in ("video", "images", "mcap") and not c.path:
-            problems.append((file, _line_for(("cameras", i), lines), f"cameras[{i}].path",
-                             f"a {c.kind} camera needs a path"))
-    if problems:
-        raise ConfigError(f"{file}: {len(problems)} problem(s) in config", problems)
+def _camera_file_problem(c: CameraConfig) -> str | None:
+    p = Path(c.path)
+    if c.kind in ("video", "mcap") and not p.is_file():
+        return f"{_CAMERA_FILES[c.kind]} not found: {p}"
+    if c.kind == "images":
+        if not p.is_dir():
+            return f"image folder not found: {p}"
+        from mocapd.drivers.cameras.cv2_capture import IMAGE_SUFFIXES, list_images
+
+        if not list_images(p):
+            return f"no images ({', '.join(IMAGE_SUFFIXES)}) in {p}"
+    if c.kind == "synthetic" and c.path not in ("open", "toy") and not p.is_file():
+        return f'body model file not found: {p} ("open" = the shipped body, "toy" = the procedural one)'
+    return None
+
+
+def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool,
+                   user_keys: bool) -> list[OutputConfig]:
+    """Per ``[[outputs]]`` entry: keys its kind does not use (``user_keys``), channel ids the
+    kind's wire cannot carry, the CAN interface, and (``check_files``, enabled outputs) the
+    DBC file and the driver, built as ``mocapd run`` builds it (nothing is opened). Returns
+    the outputs with their DBC paths resolved against the config file's folder."""
+    out = []
+    for i, raw in enumerate(_entries(data, "outputs")):
+        n0 = len(probs.items)
+        kind = raw.get("kind")
+        if user_keys and kind in OUTPUT_KEYS:
+            _check_kind_keys(raw, kind, ("outputs", i), probs)
+        chans = raw.get("channels") if isinstance(raw.get("channels"), list) else []
+        if kind in CHANNEL_INDEX_RANGE:
+            lo, hi, what = CHANNEL_INDEX_RANGE[kind]
+            for j, ch in enumerate(chans):
+                c = _valid(ChannelConfig, ch)
+                if c is not None and not lo <= c.index <= hi:
+                    probs.add(("outputs", i, "channels", j, "index"),
+                              f"{c.index} is out of {lo}..{hi}: a {kind} channel index is the {what}")
+        iface = raw.get("interface")
+        if kind in CAN_KINDS and isinstance(iface, str):
+            import can.interfaces
+
+            if iface not in can.interfaces.VALID_INTERFACES:
+                probs.add(("outputs", i, "interface"), f"unknown python-can interface {iface!r} (known: "
+                          f"{', '.join(sorted(can.interfaces.VALID_INTERFACES))})")
+        o = _valid(OutputConfig, raw)
+        if o is None:
+            continue
+        if o.kind == "dbc" and o.dbc:
+            o = o.model_copy(update={"dbc": str(_resolve(base, o.dbc))})
+            if check_files and o.enabled:
+                _check_dbc(o, ("outputs", i), probs)
+        out.append(o)
+        if check_files and o.enabled and o.kind in HARDWARE_KINDS and len(probs.items) == n0:
+            from mocapd.drivers.outputs.hardware import make_driver
+            from mocapd.drivers.outputs.retarget import Retargeter
+
+            try:  # what the driver itself refuses (limits the wire cannot carry, DBC signal ranges)
+                make_driver(o)
+                Retargeter(o.channels)
+            except (MocapError, ValueError, ArithmeticError) as e:
+                probs.add(("outputs", i), str(e))
+    return out
+
+
+def _check_kind_keys(raw: dict, kind: str, loc: tuple, probs: _Problems) -> None:
+    allowed = set(OUTPUT_KEYS[kind]) | set(OUTPUT_COMMON_KEYS)
+    for key in raw:
+        if key in OutputConfig.model_fields and key not in allowed:
+            users = [k for k, keys in OUTPUT_KEYS.items() if key in keys]
+            probs.add(loc + (key,), f"a {kind} output does not use {key} (a key of {', '.join(users)} outputs)")
+    if kind != "dbc" and isinstance(raw.get("channels"), list):
+        for j, ch in enumerate(raw["channels"]):
+            if isinstance(ch, dict) and "signal" in ch:
+                probs.add(loc + ("channels", j, "signal"), f"a {kind} output's channels have no signal (dbc only)")
+
+
+def _check_dbc(o: OutputConfig, loc: tuple, probs: _Problems) -> None:
+    """The DBC file is there, cantools reads it, and it has the message and the signals."""
+    p = Path(o.dbc)
+    if not p.is_file():
+        probs.add(loc + ("dbc",), f"DBC file not found: {p}")
+        return
+    import cantools
+
+    try:
+        db = cantools.database.load_file(str(p))
+    except Exception as e:  # cantools raises its own parse error types (and OSError, UnicodeDecodeError)
+        probs.add(loc + ("dbc",), f"cannot load DBC {p}: {e}")
+        return
+    try:
+        msg = db.get_message_by_name(o.message)
+    except KeyError:
+        probs.add(loc + ("message",), f"{p.name} has no message {o.message!r} "
+                  f"(has {', '.join(sorted(m.name for m in db.messages))})")
+        return
+    names = {s.name for s in msg.signals}
+    for j, c in enumerate(o.channels):
+        if c.signal not in names:
+            probs.add(loc + ("channels", j, "signal"),
+                      f"message {msg.name} has no signal {c.signal!r} (has {', '.join(sorted(names))})")
+    for s in o.static_signals:
+        if s not in names:
+            probs.add(loc + ("static_signals", s), f"message {msg.name} has no signal {s!r}")
 
 
 def load_config(path: str | Path | None = None) -> Config:
@@ -582,4 +812,4 @@ def load_config(path: str | Path | None = None) -> Config:
         raise ConfigError(
             f"{p}: not valid TOML", [(str(p), int(m.group(1)) if m else None, "", str(e))]
         ) from e
-    return validate_dict(data, str(p), text)
+    return validate_dict(data, str(p), text, user_keys=True)

@@ -28,9 +28,19 @@ def test_default_config_is_valid_and_complete():
         assert getattr(cfg, sec) == getattr(d, sec), sec
 
 
+#: examples that name the user's own data: valid but for that file (which check-config reports)
+USER_FILES = {"replay.toml": "cameras[0].path"}
+
+
 @pytest.mark.parametrize("example", sorted((CONFIG_DIR / "examples").glob("*.toml")), ids=lambda p: p.name)
 def test_examples_validate(example):
-    load_config(example)
+    if example.name not in USER_FILES:
+        load_config(example)
+        return
+    with pytest.raises(ConfigError) as e:
+        load_config(example)
+    ((_f, _line, key, msg),) = e.value.problems
+    assert key == USER_FILES[example.name] and "not found" in msg
 
 
 def test_misspelled_key_names_key_and_line(tmp_path):
@@ -91,6 +101,10 @@ def test_bad_toml_and_missing_file(tmp_path):
 
 
 def test_relative_paths_resolve_against_file(tmp_path):
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.calibration.formats import save_calibration
+
+    save_calibration([CameraModel.from_fov("cam0", (640, 480), 60.0)], tmp_path / "calib.toml")
     p = write(tmp_path, '[rig]\ncalibration = "calib.toml"\n')
     cfg = load_config(p)
     assert cfg.resolve_path(cfg.rig.calibration) == tmp_path / "calib.toml"

@@ -1,0 +1,373 @@
+"""A bad config is refused at load (start-up, SIGHUP reload, ``mocapd check-config``), naming
+file:line:key; check-config never says "ok" to a config that ``mocapd run`` then refuses or
+crashes on."""
+
+import textwrap
+from pathlib import Path
+
+import pytest
+from pydantic import BaseModel
+
+from mocapd.daemon import config as config_mod
+from mocapd.daemon.cli import main as cli_main
+from mocapd.daemon.config import (
+    OUTPUT_COMMON_KEYS,
+    OUTPUT_KEYS,
+    Config,
+    OutputConfig,
+    Section,
+    load_config,
+    validate_dict,
+)
+from mocapd.daemon.errors import ConfigError
+
+CAMERA = '[[cameras]]\nname = "cam0"\nkind = "fake"\n'
+
+
+def write(tmp_path: Path, text: str, name: str = "c.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+def problems(path: Path) -> list[tuple[int | None, str, str]]:
+    """(line, key, message) of every problem ``load_config`` reports."""
+    with pytest.raises(ConfigError) as e:
+        load_config(path)
+    assert all(f == str(path) for f, *_ in e.value.problems)
+    return [(line, key, msg) for _f, line, key, msg in e.value.problems]
+
+
+def check_config(capsys, path: Path) -> tuple[int, str]:
+    rc = cli_main(["check-config", str(path)])
+    out = capsys.readouterr()
+    return rc, out.out + out.err
+
+
+def channel(index: int = 1, unit: str = "us", lo: float = 1000.0, hi: float = 2000.0, extra: str = "") -> str:
+    return (f'[[outputs.channels]]\nname = "c{index}"\nindex = {index}\njoint = "l_elbow"\nunit = "{unit}"\n'
+            f"neutral = {(lo + hi) / 2}\nmin = {lo}\nmax = {hi}\nmax_speed = 100.0\n{extra}")
+
+
+DBC = """\
+VERSION ""
+
+BO_ 100 JointCmd: 8 Vector__XXX
+ SG_ S0 : 0|16@1- (0.01,0) [-180|180] "deg" Vector__XXX
+ SG_ S1 : 16|16@1- (0.01,0) [-180|180] "deg" Vector__XXX
+"""
+
+
+# ------------------------------------------------------------ 1. NaN / inf
+def test_every_config_model_refuses_nan_and_inf():
+    """One rule on the base model covers every float of every section, present and future."""
+    assert Section.model_config["allow_inf_nan"] is False
+    models = [v for v in vars(config_mod).values() if isinstance(v, type) and issubclass(v, BaseModel)
+              and v is not BaseModel]
+    assert models and all(issubclass(m, Section) for m in models)
+
+
+@pytest.mark.parametrize("section,key,value", [
+    ("daemon", "shutdown_timeout_s", "inf"),  # SIGTERM used to abort: OverflowError: timestamp out of range
+    ("daemon", "status_interval_s", "inf"),
+    ("cameras", "fps", "inf"),
+    ("cameras", "read_timeout_s", "inf"),
+    ("cameras", "open_timeout_s", "+inf"),
+    ("cameras", "orbit_deg", "-inf"),
+    ("rig", "sync_tolerance_ms", "inf"),
+    ("rig", "max_set_wait_ms", "nan"),
+    ("filter", "lost_after_s", "inf"),
+    ("filter", "max_jump_m", "inf"),
+    ("filter", "beta", "nan"),
+    ("recording", "chunk_seconds", "inf"),
+    ("preview", "jpeg_fps", "inf"),
+    ("fitting", "lr", "inf"),
+])
+def test_nan_and_inf_are_refused(tmp_path, section, key, value):
+    if section == "cameras":
+        text = f"{CAMERA}{key} = {value}\n"
+        want = (4, f"cameras[0].{key}")
+    else:
+        text = f"{CAMERA}[{section}]\n{key} = {value}\n"
+        want = (5, f"{section}.{key}")
+    ((line, k, msg),) = problems(write(tmp_path, text))
+    assert (line, k) == want and "finite" in msg
+
+
+def test_nan_and_inf_refused_in_outputs_and_check_config_says_so(tmp_path, capsys):
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "vmc"\nqueue = 4\n'
+              '[[outputs]]\nkind = "maestro"\nport = "loop://"\nrate_hz = inf\n'
+              + channel(extra="offset = nan\n"))
+    got = {(line, k) for line, k, _ in problems(p)}
+    assert got == {(10, "outputs[1].rate_hz"), (20, "outputs[1].channels[0].offset")}
+    p2 = write(tmp_path, CAMERA + "[daemon]\nshutdown_timeout_s = inf\n", "d.toml")
+    rc, out = check_config(capsys, p2)
+    assert rc == 1 and f"{p2}:5: daemon.shutdown_timeout_s: Input should be a finite number" in out
+
+
+# ------------------------------------------------------ 2. CubeMars ranges
+CUBEMARS = CAMERA + '[[outputs]]\nkind = "cubemars"\nport = "c"\ninterface = "virtual"\nmit_ranges = {r}\n'
+
+
+@pytest.mark.parametrize("ranges,bad", [
+    ("[0, 0, 0, 0, 0]", 5),  # used to raise ZeroDivisionError in cubemars.float_to_uint at run / reload
+    ("[12.5, 50.0, -25.0, 500.0, 5.0]", 1),
+    ("[12.5, 50.0, 25.0, inf, 5.0]", 1),
+])
+def test_cubemars_ranges_must_be_finite_and_positive(tmp_path, ranges, bad):
+    p = write(tmp_path, CUBEMARS.format(r=ranges) + channel(unit="rad", lo=-1.0, hi=1.0))
+    got = problems(p)
+    assert len(got) == bad and all(line == 8 and k.startswith("outputs[0].mit_ranges[") for line, k, _ in got)
+
+
+def test_cubemars_default_ranges_load(tmp_path):
+    cfg = load_config(write(tmp_path, CUBEMARS.format(r="[12.5, 50.0, 25.0, 500.0, 5.0]")
+                            + channel(unit="rad", lo=-1.0, hi=1.0)))
+    assert cfg.outputs[0].mit_ranges == (12.5, 50.0, 25.0, 500.0, 5.0)
+
+
+# ------------------------------------------- 3. what mocapd run used to refuse
+def test_missing_or_unreadable_calibration_is_refused(tmp_path, monkeypatch):
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.calibration.formats import save_calibration
+
+    ((line, k, msg),) = problems(write(tmp_path, CAMERA + '[rig]\ncalibration = "/nonexistent/calib.toml"\n'))
+    assert (line, k) == (5, "rig.calibration") and "calibration file not found" in msg
+    (tmp_path / "broken.toml").write_text("[cam_0\n")
+    ((line, k, msg),) = problems(write(tmp_path, CAMERA + '[rig]\ncalibration = "broken.toml"\n'))
+    assert (line, k) == (5, "rig.calibration") and "broken.toml" in msg
+    # relative to the config file's folder, not the working directory
+    save_calibration([CameraModel.from_fov("cam0", (640, 480), 60.0)], tmp_path / "rig" / "calib.toml")
+    monkeypatch.chdir("/")
+    cfg = load_config(write(tmp_path, CAMERA + '[rig]\ncalibration = "rig/calib.toml"\n'))
+    assert cfg.resolve_path(cfg.rig.calibration) == tmp_path / "rig" / "calib.toml"
+
+
+@pytest.mark.parametrize("kind,unit,good,bad", [
+    ("maestro", "us", 127, 300),  # maestro._chan: a 7-bit data byte
+    ("maestro", "us", 0, 128),
+    ("ssc32", "us", 31, 32),
+    ("dynamixel", "deg", 252, 254),  # 254 = the broadcast id
+    ("odrive", "turns", 63, 200),  # CAN Simple: 6-bit node id
+    ("cubemars", "rad", 0x7FF, 0x800),  # the 11-bit standard id
+])
+def test_channel_index_must_fit_the_kinds_wire(tmp_path, kind, unit, good, bad):
+    head = CAMERA + f'[[outputs]]\nkind = "{kind}"\nport = "loop://"\n' + (
+        'interface = "virtual"\n' if kind in ("odrive", "cubemars") else "")
+    lo, hi = (1000.0, 2000.0) if unit == "us" else (-1.0, 1.0)
+    load_config(write(tmp_path, head + channel(good, unit, lo, hi)))
+    ((line, k, msg),) = problems(write(tmp_path, head + channel(bad, unit, lo, hi)))
+    n = head.count("\n")
+    assert (line, k) == (n + 3, "outputs[0].channels[0].index") and f"{bad} is out of" in msg
+    # a TOML float that is a whole number is an index too
+    ((_line, k, _msg),) = problems(write(tmp_path, head + channel(bad, unit, lo, hi).replace(f"index = {bad}\n",
+                                                                                           f"index = {bad}.0\n")))
+    assert k == "outputs[0].channels[0].index"
+
+
+def test_dbc_file_must_exist_and_parse_and_have_message_and_signals(tmp_path, monkeypatch):
+    head = CAMERA + '[[outputs]]\nkind = "dbc"\nport = "v"\ninterface = "virtual"\ndbc = "{dbc}"\nmessage = "{msg}"\n'
+    ch = channel(0, "deg", -90.0, 90.0, 'signal = "{sig}"\n')
+    text = head + ch
+
+    ((line, k, msg),) = problems(write(tmp_path, text.format(dbc="/nonexistent.dbc", msg="JointCmd", sig="S0")))
+    assert (line, k) == (8, "outputs[0].dbc") and "DBC file not found: /nonexistent.dbc" in msg
+    (tmp_path / "bad.dbc").write_text("BO_ this is not a dbc\n")
+    ((line, k, msg),) = problems(write(tmp_path, text.format(dbc="bad.dbc", msg="JointCmd", sig="S0")))
+    assert (line, k) == (8, "outputs[0].dbc") and "cannot load DBC" in msg
+    (tmp_path / "joint.dbc").write_text(DBC)
+    ((line, k, msg),) = problems(write(tmp_path, text.format(dbc="joint.dbc", msg="Nope", sig="S0")))
+    assert (line, k) == (9, "outputs[0].message") and "no message 'Nope'" in msg
+    ((line, k, msg),) = problems(write(tmp_path, text.format(dbc="joint.dbc", msg="JointCmd", sig="S9")))
+    assert (line, k) == (19, "outputs[0].channels[0].signal") and "no signal 'S9'" in msg
+    # relative to the config's folder, resolved at load (the driver gets the same file)
+    monkeypatch.chdir("/")
+    cfg = load_config(write(tmp_path, text.format(dbc="joint.dbc", msg="JointCmd", sig="S0")))
+    assert cfg.outputs[0].dbc == str(tmp_path / "joint.dbc")
+    # a disabled output's file is not needed
+    off = text.format(dbc="/nonexistent.dbc", msg="JointCmd", sig="S0").replace("dbc = ", "enabled = false\ndbc = ")
+    assert not load_config(write(tmp_path, off)).outputs[0].enabled
+
+
+def test_dbc_channel_limits_beyond_the_signal_are_refused_at_load(tmp_path):
+    """What only the driver knows (the DBC signal's range) is found at load too: the enabled
+    hardware outputs' drivers are built (not opened) as mocapd run builds them."""
+    (tmp_path / "joint.dbc").write_text(DBC)
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "dbc"\nport = "v"\ninterface = "virtual"\ndbc = "joint.dbc"\n'
+              'message = "JointCmd"\n' + channel(0, "deg", -200.0, 90.0, 'signal = "S0"\n'))
+    ((line, k, msg),) = problems(p)
+    assert (line, k) == (4, "outputs[0]") and "exceed signal S0 range" in msg
+
+
+def test_limits_the_wire_cannot_carry_are_refused_at_load(tmp_path):
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "maestro"\nport = "loop://"\n' + channel(lo=1000.0, hi=5000.0))
+    ((line, k, msg),) = problems(p)  # 5000 us is beyond the Maestro's 14-bit quarter-us target
+    assert (line, k) == (4, "outputs[0]") and "cannot be sent as maestro commands" in msg
+
+
+def test_euler_order_must_name_each_axis_once(tmp_path):
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "maestro"\nport = "loop://"\n'
+              + channel(extra='angle = "euler_x"\neuler_order = "xxz"\n'))
+    ((_line, k, msg),) = problems(p)
+    assert k == "outputs[0].channels[0].euler_order" and "should match pattern" in msg
+
+
+def test_unknown_can_interface_is_refused(tmp_path):
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "odrive"\nport = "can0"\ninterface = "nosuchiface"\n'
+              + channel(3, "turns", -1.0, 1.0))
+    ((line, k, msg),) = problems(p)
+    assert (line, k) == (7, "outputs[0].interface") and "unknown python-can interface 'nosuchiface'" in msg
+    assert "socketcan" in msg and "virtual" in msg
+    load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "odrive"\nport = "can0"\ninterface = "socketcan"\n'
+                      + channel(3, "turns", -1.0, 1.0)))
+
+
+def test_recording_dir_must_be_writable_when_recording(tmp_path):
+    (tmp_path / "afile").write_text("")
+    for d, why in (("/proc/nope", "/proc"), ("afile/rec", "not a folder")):
+        ((line, k, msg),) = problems(write(tmp_path, CAMERA + f'[recording]\nenabled = true\ndir = "{d}"\n'))
+        assert (line, k) == (6, "recording.dir") and why in msg
+    # not recording: not checked (the shipped default must run from a read-only working directory)
+    load_config(write(tmp_path, CAMERA + '[recording]\nenabled = false\ndir = "/proc/nope"\n'))
+    cfg = load_config(write(tmp_path, CAMERA + '[recording]\nenabled = true\ndir = "new/rec"\n'))
+    assert cfg.resolve_path(cfg.recording.dir) == tmp_path / "new" / "rec"
+    assert not (tmp_path / "new").exists() and [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+@pytest.mark.parametrize("kind,path,why", [
+    ("video", "take/cam0.mp4", "video file not found"),  # mocapd run used to retry forever
+    ("mcap", "session.mcap", "recording not found"),
+    ("images", "frames", "image folder not found"),
+    ("images", "empty", "no images"),
+    ("synthetic", "me.npz", "body model file not found"),
+])
+def test_missing_camera_files_are_refused(tmp_path, kind, path, why):
+    (tmp_path / "empty").mkdir()
+    ((line, k, msg),) = problems(write(tmp_path, f'[[cameras]]\nname = "cam0"\nkind = "{kind}"\npath = "{path}"\n'))
+    assert (line, k) == (4, "cameras[0].path") and why in msg and str(tmp_path / path) in msg
+
+
+def test_camera_files_resolve_against_the_config_folder(tmp_path, monkeypatch):
+    (tmp_path / "take").mkdir()
+    (tmp_path / "take" / "cam0.mp4").write_bytes(b"\0")
+    (tmp_path / "frames").mkdir()
+    (tmp_path / "frames" / "000.png").write_bytes(b"\0")
+    monkeypatch.chdir("/")
+    cfg = load_config(write(tmp_path, '[[cameras]]\nname = "a"\nkind = "video"\npath = "take/cam0.mp4"\n'
+                            '[[cameras]]\nname = "b"\nkind = "images"\npath = "frames"\n'
+                            '[[cameras]]\nname = "c"\nkind = "synthetic"\npath = "toy"\n'))
+    assert [c.path for c in cfg.cameras] == [str(tmp_path / "take/cam0.mp4"), str(tmp_path / "frames"), "toy"]
+
+
+def test_check_config_refuses_what_run_refuses(tmp_path, capsys):
+    """The audit's configs: check-config used to say ok to each of them."""
+    for name, text, key in [
+        ("calib", CAMERA + '[rig]\ncalibration = "/nonexistent/calib.toml"\n', "rig.calibration"),
+        ("maestro", CAMERA + '[[outputs]]\nkind = "maestro"\nport = "loop://"\n' + channel(300),
+         "outputs[0].channels[0].index"),
+        ("odrive", CAMERA + '[[outputs]]\nkind = "odrive"\nport = "v"\ninterface = "virtual"\n'
+         + channel(200, "turns", -1.0, 1.0), "outputs[0].channels[0].index"),
+        ("dbc", CAMERA + '[[outputs]]\nkind = "dbc"\nport = "v"\ninterface = "virtual"\ndbc = "/nonexistent.dbc"\n'
+         'message = "M"\n' + channel(0, "deg", -1.0, 1.0, 'signal = "S"\n'), "outputs[0].dbc"),
+        ("iface", CAMERA + '[[outputs]]\nkind = "odrive"\nport = "can0"\ninterface = "nosuchiface"\n'
+         + channel(3, "turns", -1.0, 1.0), "outputs[0].interface"),
+        ("rec", CAMERA + '[recording]\nenabled = true\ndir = "/proc/nope"\n', "recording.dir"),
+        ("video", '[[cameras]]\nname = "cam0"\nkind = "video"\npath = "nope.mp4"\n', "cameras[0].path"),
+        ("nocam", "[daemon]\nlog_level = \"info\"\n", "cameras"),
+    ]:
+        p = write(tmp_path, text, f"{name}.toml")
+        rc, out = check_config(capsys, p)
+        assert rc == 1 and not out.rstrip().endswith(": ok") and f"{p}" in out and f": {key}: " in out, (name, out)
+
+
+# ------------------------------------------------- 4. keys of another kind
+def test_keys_of_another_output_kind_are_refused(tmp_path):
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "vmc"\nudp_port = 39540\ntcp_port = 5\nchannels = []\n')
+    got = problems(p)
+    assert [(line, k) for line, k, _ in got] == [(7, "outputs[0].tcp_port"), (8, "outputs[0].channels")]
+    assert "a vmc output does not use tcp_port (a key of websocket outputs)" in got[0][2]
+    assert "a vmc output does not use channels (a key of maestro, ssc32, dynamixel" in got[1][2]
+
+
+def test_channel_signal_is_for_dbc_only(tmp_path):
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "maestro"\nport = "loop://"\nbaudrate = 9600\n'
+              'interface = "virtual"\nmit_kp = 3.0\n' + channel(extra='signal = "S0"\n'))
+    got = {(line, k) for line, k, _ in problems(p)}
+    assert got == {(8, "outputs[0].interface"), (9, "outputs[0].mit_kp"), (19, "outputs[0].channels[0].signal")}
+
+
+def test_output_key_table_covers_every_key_and_kind():
+    kinds = set(OutputConfig.model_fields["kind"].annotation.__args__)
+    assert set(OUTPUT_KEYS) == kinds
+    used = set(OUTPUT_COMMON_KEYS).union(*OUTPUT_KEYS.values())
+    assert used == set(OutputConfig.model_fields), "a key no kind uses, or a table entry that is not a key"
+
+
+def test_dumped_configs_still_validate(tmp_path):
+    """A dict dumped from a Config holds every key of every output (replay, demo): fine."""
+    cfg = load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "vmc"\n[[outputs]]\nkind = "maestro"\n'
+                            'port = "loop://"\n' + channel()))
+    again = validate_dict(cfg.model_dump(exclude={"source"}), cfg.source)
+    assert again.outputs == cfg.outputs
+
+
+# ------------------------------------------------ 5. every problem at once
+def test_problems_of_every_stage_are_reported_together(tmp_path):
+    """Field errors, cross checks, path checks and output checks of all sections in one report:
+    fixing one does not reveal the next."""
+    p = write(tmp_path, """\
+        [[cameras]]
+        name = "a"
+        kind = "video"
+        path = "missing.mp4"
+        [[cameras]]
+        name = "a"
+        kind = "fake"
+        fps = inf
+        [rig]
+        calibration = "nope.toml"
+        [fitting]
+        iters = -1
+        [filter]
+        lost_after_s = 0
+        [recording]
+        enabled = true
+        dir = "/proc/nope"
+        [model]
+        path = "other.onnx"
+        [[outputs]]
+        kind = "vmc"
+        tcp_port = 5
+        [[outputs]]
+        kind = "maestro"
+        port = "loop://"
+        [[outputs.channels]]
+        name = "c"
+        index = 300
+        joint = "l_elbow"
+        unit = "us"
+        neutral = 1500.0
+        min = 1000.0
+        max = 2000.0
+        max_speed = 100.0
+        [[outputs]]
+        kind = "odrive"
+        port = "can0"
+        interface = "nosuchiface"
+        """)
+    got = {(line, k) for line, k, _ in problems(p)}
+    assert got == {
+        (4, "cameras[0].path"), (8, "cameras[1].fps"), (10, "rig.calibration"), (12, "fitting.iters"),
+        (14, "filter.lost_after_s"), (17, "recording.dir"), (19, "model.path"), (22, "outputs[0].tcp_port"),
+        (28, "outputs[1].channels[0].index"), (35, "outputs[2]"), (38, "outputs[2].interface"),
+    }  # cameras[1] does not validate (fps), so its duplicate name is not compared; outputs[2]: no channels
+
+
+def test_the_report_is_in_file_order(tmp_path):
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "vmc"\ntcp_port = 5\n[fitting]\niters = -1\n')
+    assert [line for line, _k, _m in problems(p)] == [6, 8]
+
+
+def test_shipped_default_still_runs_without_recording_checks(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert load_config(None).cameras and Config().recording.enabled is False
