@@ -390,6 +390,9 @@ class _CameraWorker:
         self.last_frame_mono = 0.0
         self.last_ts: int | None = None
         self.detector = None
+        # why this camera's source gave up for good (a file that cannot be opened or decoded)
+        self.error: str | None = None
+        self._final_failure = False
         self._threads: list[threading.Thread] = []
 
     def prepare(self) -> None:
@@ -409,7 +412,16 @@ class _CameraWorker:
     # -- source ---------------------------------------------------------
     def _open(self):
         src = self.pipe.comp.open_camera(self.cfg, self.model)
-        src.open()
+        try:
+            src.open()
+        except BaseException:
+            # a device may come back; a file that does not open or decode will not
+            self._final_failure = getattr(src, "retry_open", True) is False
+            try:
+                src.close()
+            except Exception as e:
+                log.debug("camera %s: close failed: %s", self.name, e)
+            raise
         return src
 
     def _close_src(self) -> None:
@@ -436,6 +448,10 @@ class _CameraWorker:
                     except Exception as e:  # DeviceError, or anything a driver raises: retry
                         self.failures += 1
                         self.up = False
+                        if self._final_failure:  # a file: no retry, this camera ends here
+                            self.error = str(e)
+                            log.error("camera %s: %s", self.name, e)
+                            break
                         if isinstance(e, DeviceError):
                             log.warning("camera %s: cannot open (%s); retrying in %.1f s", self.name, e, backoff)
                         else:
@@ -542,7 +558,8 @@ class _CameraWorker:
             self._driver = (int(src_stats.get("failures", 0)), int(src_stats.get("reconnects", 0)))
         df, dr = getattr(self, "_driver", (0, 0))
         return {"frames": self.frames, "failures": failures + df, "reconnects": reconnects + dr,
-                "up": self.up, "ended": self.ended, "drops": self.pipe._sync_box.drops.get(self.name, 0)}
+                "up": self.up, "ended": self.ended, "drops": self.pipe._sync_box.drops.get(self.name, 0),
+                "error": self.error}
 
     @property
     def alive(self) -> bool:
@@ -1194,6 +1211,12 @@ class Pipeline:
     def estopped(self) -> bool:
         v = getattr(self._fanout, "estopped", None)
         return bool(v) if isinstance(v, bool) else self._estop_flag
+
+    @property
+    def source_errors(self) -> dict[str, str]:
+        """camera -> why its source gave up for good (a file source that cannot be opened
+        or decoded; live devices are retried instead and never appear here)."""
+        return {n: w.error for n, w in self.workers.items() if w.error is not None}
 
     # -- shutdown ---------------------------------------------------------
     def wait_done(self, timeout: float | None = None) -> bool:

@@ -13,12 +13,24 @@ POSES.npz (written with fixed zip metadata, uncompressed, no pickles):
 tracking / lost / reacquired / none), plus ``cameras (C,)``, ``frame``,
 ``mocap_framerate`` and ``gender`` (AMASS-style). One row per frame set; a
 row without a pose holds NaN (and ``tracking`` says why).
+
+``--max-frames N``: every camera's source stops after N frames, so the pose file,
+the sinks and the recording all get the same N frame sets (the sinks and the
+recording's poses and 3D keypoints are also cut at the N-th set, for views that
+do not pair up into sets one to one). Output paths are checked before anything
+runs. An input that cannot be opened or decoded ends the replay with an error
+naming it; a video that decodes only in part is replayed as far as it decodes and
+the summary says where it stopped.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import logging
+import os
+import tempfile
+import threading
 import time
 import zipfile
 from dataclasses import dataclass, field
@@ -28,7 +40,7 @@ import numpy as np
 
 from mocapd.daemon.config import Config, load_config, validate_dict
 from mocapd.daemon.errors import ConfigError, MocapError
-from mocapd.daemon.pipeline import Components, FrameResult, Pipeline
+from mocapd.daemon.pipeline import Components, FrameResult, Pipeline, default_components
 from mocapd.fitting.types import N_KP
 
 log = logging.getLogger("mocapd.replay")
@@ -113,6 +125,24 @@ def replay_config(inputs: list[str | Path], base: Config | None = None, *, realt
     return validate_dict(d, base.source or "<replay>").model_copy(update={"source": base.source})
 
 
+def check_output_path(path: str | Path, option: str, inputs: list[str | Path] = ()) -> Path:
+    """Make sure ``path`` can be written before the replay starts (its folder is created,
+    a probe file is written there and removed). Raises ConfigError naming ``option``."""
+    p = Path(path).expanduser()
+    if p.is_dir():
+        raise ConfigError(f"{option} {p}: is a folder, not a file")
+    if any(p.resolve() == Path(i).expanduser().resolve() for i in inputs):
+        raise ConfigError(f"{option} {p}: is one of the inputs")
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".probe", dir=p.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise ConfigError(f"{option} {p}: cannot write there ({e.strerror or e})") from e
+    return p
+
+
 def load_calibration_any(path: str | Path) -> dict:
     from mocapd.calibration.formats import load_calibration
 
@@ -185,39 +215,181 @@ def save_npz_deterministic(path: str | Path, arrays: dict) -> Path:
     """An .npz numpy can load, byte-identical for identical arrays (fixed zip
     dates, sorted members, stored uncompressed, no pickles)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
-        for name in sorted(arrays):
-            buf = io.BytesIO()
-            np.lib.format.write_array(buf, np.asarray(arrays[name]), allow_pickle=False)
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.external_attr = 0o644 << 16
-            z.writestr(info, buf.getvalue())
-    tmp.replace(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
+            for name in sorted(arrays):
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.asarray(arrays[name]), allow_pickle=False)
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.external_attr = 0o644 << 16
+                z.writestr(info, buf.getvalue())
+        tmp.replace(path)
+    except OSError as e:
+        raise MocapError(f"cannot write {path}: {e.strerror or e}") from e
     return path
 
 
 # ------------------------------------------------------------------ run
+class _ReplaySource:
+    """A camera source as :func:`run_replay` hands it to the pipeline: it ends after
+    ``limit`` frames (``--max-frames``; counted per camera in ``counts``, also over a
+    reopen) and keeps the driver reachable after the pipeline let it go, for
+    ``incomplete`` (where a file stopped decoding)."""
+
+    def __init__(self, src, name: str, limit: int | None, counts: dict[str, int]):
+        self._src = src
+        self._name = name
+        self._limit = limit
+        self._counts = counts
+
+    def _spent(self) -> bool:
+        return self._limit is not None and self._counts.get(self._name, 0) >= self._limit
+
+    def open(self) -> _ReplaySource:
+        self._src.open()
+        return self
+
+    def read(self, timeout: float):
+        if self._spent():
+            return None
+        f = self._src.read(timeout)
+        if f is not None:
+            self._counts[self._name] = self._counts.get(self._name, 0) + 1
+        return f
+
+    @property
+    def at_end(self) -> bool:
+        return self._spent() or bool(getattr(self._src, "at_end", False))
+
+    def __getattr__(self, name: str):
+        return getattr(self._src, name)
+
+
+class _SetBudget:
+    """``--max-frames N`` as frame sets: ``admit(seq)`` is False for what comes after the
+    N-th set. Lossless sets are numbered 1, 2, ... without gaps, so that is ``seq <= N``;
+    a realtime (dropping) run knows its last set once N results are in."""
+
+    def __init__(self, n: int | None, lossless: bool):
+        self.n = n
+        self.last_seq: int | None = n if (n is not None and lossless) else None
+        self.collected = 0
+
+    def admit(self, seq: int) -> bool:
+        return self.last_seq is None or seq <= self.last_seq
+
+    def take(self, seq: int) -> bool:
+        """Whether the result of set ``seq`` belongs to the run (called in order)."""
+        if self.n is None:
+            return True
+        if self.collected >= self.n or not self.admit(seq):
+            return False
+        self.collected += 1
+        if self.collected >= self.n and self.last_seq is None:
+            self.last_seq = seq
+        return True
+
+    @property
+    def full(self) -> bool:
+        return self.n is not None and self.collected >= self.n
+
+
+class _Gated:
+    """A sink fan-out or recorder that passes poses (and 3D keypoints) of admitted sets only."""
+
+    def __init__(self, inner, budget: _SetBudget):
+        self._inner = inner
+        self._budget = budget
+
+    def publish(self, pose, *a, **k):
+        if self._budget.admit(pose.seq):
+            return self._inner.publish(pose, *a, **k)
+        return None
+
+    def write_pose(self, pose, *a, **k):
+        if self._budget.admit(pose.seq):
+            self._inner.write_pose(pose, *a, **k)
+
+    def write_keypoints3d(self, kp, *a, **k):
+        if self._budget.admit(kp.seq):
+            self._inner.write_keypoints3d(kp, *a, **k)
+
+    def __getattr__(self, name: str):
+        return getattr(self._inner, name)
+
+
+def _replay_components(comp: Components, budget: _SetBudget, max_frames: int | None,
+                       sources: dict[str, list]) -> Components:
+    counts: dict[str, int] = {}
+    open_camera = comp.open_camera
+
+    def open_limited(cfg, model=None, **kw):
+        src = _ReplaySource(open_camera(cfg, model, **kw), cfg.name, max_frames, counts)
+        sources.setdefault(cfg.name, []).append(src)
+        return src
+
+    repl: dict = {"open_camera": open_limited}
+    if max_frames is not None:
+        make_fanout = comp.make_fanout
+        repl["make_fanout"] = lambda sinks: _Gated(make_fanout(sinks), budget)
+        if comp.make_recorder is not None:
+            make_recorder = comp.make_recorder
+            repl["make_recorder"] = lambda *a, **k: _Gated(make_recorder(*a, **k), budget)
+    return dataclasses.replace(comp, **repl)
+
+
+def check_inputs(cfg: Config, components: Components) -> None:
+    """Open and close every camera of ``cfg`` once before the pipeline (and the model)
+    starts: a file that cannot be opened or decoded fails here. Raises MocapError
+    naming the camera and the file."""
+    for c in cfg.cameras:
+        try:
+            src = components.open_camera(c, None)
+        except MocapError as e:
+            raise MocapError(f"cannot replay: {e}") from e
+        try:
+            src.open()
+        except MocapError as e:
+            raise MocapError(f"cannot replay: {e}") from e
+        finally:
+            try:
+                src.close()
+            except Exception as e:  # noqa: BLE001 - only a probe
+                log.debug("camera %s: close after the check failed: %s", c.name, e)
+
+
 def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = None,
                out_recording: str | Path | None = None, max_frames: int | None = None,
                components: Components | None = None, preview=None, on_result=None) -> ReplayRun:
-    """Run ``cfg``'s (file) cameras through the pipeline to their end; collect every result."""
+    """Run ``cfg``'s (file) cameras through the pipeline to their end (or ``max_frames``
+    frame sets); collect every result.
+
+    Raises MocapError when an input cannot be opened or decoded (before anything else
+    starts, or as soon as the pipeline finds it); a file that stops decoding part way
+    is replayed as far as it goes and named in ``ReplayRun.extra["incomplete"]``."""
+    if max_frames is not None and max_frames < 1:
+        raise ConfigError(f"--max-frames {max_frames}: at least 1")
+    comp = components or default_components()
+    check_inputs(cfg, comp)
     results: list[FrameResult] = []
-    enough = __import__("threading").Event()
+    enough = threading.Event()
+    budget = _SetBudget(max_frames, lossless=fast)
+    sources: dict[str, list[_ReplaySource]] = {}
 
     def collect(r: FrameResult) -> None:
-        if max_frames is not None and len(results) >= max_frames:
+        if not budget.take(r.seq):
             enough.set()
             return
         results.append(r)
         if on_result is not None:
             on_result(r)
-        if max_frames is not None and len(results) >= max_frames:
+        if budget.full:
             enough.set()
 
-    pipe = Pipeline(cfg, components, lossless=fast, data_time=True, on_result=collect,
-                    recording_path=out_recording, calibration=calibration)
+    pipe = Pipeline(cfg, _replay_components(comp, budget, max_frames, sources), lossless=fast, data_time=True,
+                    on_result=collect, recording_path=out_recording, calibration=calibration)
     if preview is not None:
         pipe.add_view_listener(preview.publish_view)
         pipe.add_pose_listener(preview.publish_pose)
@@ -227,15 +399,24 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     pipe.start()
     try:
         while not pipe.wait_done(0.2):
-            if enough.is_set():
+            if enough.is_set() or pipe.source_errors:
                 break
     except KeyboardInterrupt:
         log.warning("interrupted: writing what was processed")
     finally:
         pipe.stop(timeout=cfg.daemon.shutdown_timeout_s + (30.0 if fast else 0.0))
     wall = time.perf_counter() - t0
+    errors = pipe.source_errors
+    if errors:
+        raise MocapError("cannot replay: " + "; ".join(errors.values()))
+    incomplete = {}
+    for name, srcs in sources.items():
+        notes = [n for s in srcs if (n := getattr(s, "incomplete", None))]
+        if notes:
+            incomplete[name] = notes[0]
     return ReplayRun(results, [c.name for c in cfg.cameras], wall, pipe.stats(), pipe.metrics.summary(),
-                     getattr(pipe, "recording_file", None), {"multiview": pipe.multiview, "lossless": fast},
+                     getattr(pipe, "recording_file", None),
+                     {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete},
                      dict(pipe.calibration))
 
 
@@ -260,6 +441,8 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
     for name, st in run.stats.get("sinks", {}).items():
         keys = [k for k in ("sent", "submitted", "drops", "errors", "clients") if k in st]
         rows.append((f"sink {name}", ", ".join(f"{k} {st[k]}" for k in keys) or "-"))
+    for name, note in run.extra.get("incomplete", {}).items():
+        rows.append((f"{name} ended early", note))
     return rows
 
 
@@ -269,6 +452,13 @@ def format_table(rows: list[tuple[str, str]]) -> str:
 
 
 def main(args) -> int:
+    check_output_path(args.out_poses, "--out-poses", args.inputs)
+    if args.out_recording:
+        check_output_path(args.out_recording, "--out-recording", args.inputs)
+        if Path(args.out_recording).expanduser().resolve() == Path(args.out_poses).expanduser().resolve():
+            raise ConfigError("--out-recording and --out-poses name the same file")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise ConfigError(f"--max-frames {args.max_frames}: at least 1")
     base = load_config(args.config) if args.config else None
     names = args.names.split(",") if args.names else None
     cfg = replay_config(args.inputs, base, realtime=args.realtime, names=names, outputs=not args.no_outputs)

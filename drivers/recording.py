@@ -24,8 +24,15 @@ topic                     schema                        payload
 
 Every project payload carries a ``kind`` string (plain data, never a class
 path). Message times (log and publish time, and each payload's timestamp) are
-the capture times: host ``time.monotonic_ns()``; the ``mocapd`` metadata
-record holds the wall-clock time of the start for tools that want dates.
+the capture times: host ``time.monotonic_ns()`` for live cameras, the file's
+own time for a replay (``mocapd replay --out-recording``). The ``mocapd``
+metadata record is written just before the first message and holds the start
+on the messages' clock (``start_monotonic_ns``: the writer's ``start_ns``, else
+the first message's time; ``clock`` says ``monotonic`` when that is within 5 s
+of this host's monotonic clock, else ``file``) and the wall-clock time
+(``start_unix_ns``) for tools that want dates. A calibration written without a
+time gets the recording's time: the first message's (it is still written
+first), or the latest one's.
 
 Reading (:func:`read_recording`, :func:`iter_recording`) walks the file record
 by record and stops at the first incomplete or corrupt record, so a file cut
@@ -70,6 +77,9 @@ TOPIC_CALIBRATION = "/calibration"
 TOPIC_KEYPOINTS3D = "/keypoints3d"
 TOPIC_POSE = "/pose"
 TOPIC_SKELETON = "/skeleton"
+#: a stored start may lie this much after the earliest message (another camera's frame
+#: was written first); further is a start on another clock (see ``Recording.start_ns``)
+START_SLACK_NS = 1_000_000_000
 
 
 def image_topic(camera: str) -> str:
@@ -294,12 +304,17 @@ class McapRecorder:
     """Write one recording. Thread-safe; lossless (every call is written or raises).
 
     ``path``: the .mcap file (folders are created). ``cfg``: jpeg quality,
-    chunk caps, whether frames are recorded. Raises RecordingError when the file
-    cannot be written. Use as a context manager or call :meth:`close`.
+    chunk caps, whether frames are recorded. ``start_ns``: the recording's start
+    on its messages' clock, when the writer knows it; else the first message's
+    time (``start_monotonic_ns`` is None until then). Raises RecordingError when
+    the file cannot be written. Use as a context manager or call :meth:`close`.
     """
 
+    #: a start within this of ``time.monotonic_ns()`` is on this host's monotonic clock
+    LIVE_CLOCK_NS = 5_000_000_000
+
     def __init__(self, path: str | Path, cfg: RecordingConfig | None = None, *,
-                 metadata: dict[str, str] | None = None):
+                 metadata: dict[str, str] | None = None, start_ns: int | None = None):
         from mcap.writer import CompressionType, Writer
 
         from mocapd.daemon.config import RecordingConfig
@@ -313,11 +328,11 @@ class McapRecorder:
             raise RecordingError(f"cannot create recording {self.path}: {e}") from e
         self._w = Writer(self._f, chunk_size=self.cfg.chunk_bytes, compression=CompressionType.ZSTD)
         self._w.start(profile="", library="mocapd")
-        self.start_monotonic_ns = time.monotonic_ns()
-        meta = {"start_monotonic_ns": str(self.start_monotonic_ns), "start_unix_ns": str(time.time_ns()),
-                "clock": "monotonic", "format": "mocapd-recording-1"}
-        meta.update(metadata or {})
-        self._w.add_metadata("mocapd", meta)
+        self.start_monotonic_ns: int | None = None if start_ns is None else int(start_ns)
+        self._extra_meta = dict(metadata or {})
+        self._meta_written = False
+        self._last_ns: int | None = None  # the latest message time written
+        self._untimed_calibration: dict | None = None  # written with the first message's time
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._camera_info: dict[str, CameraModel] = {}
@@ -344,25 +359,61 @@ class McapRecorder:
             self._channels[topic] = ch
         return ch
 
-    def _write(self, topic: str, schema: str, payload: dict, t_ns: int) -> None:
+    def _write_metadata_locked(self, first_ns: int) -> None:
+        """The ``mocapd`` metadata record, once, before the first message: the start on
+        the messages' clock (the writer's ``start_ns``, else ``first_ns``)."""
+        if self._meta_written:
+            return
+        if self.start_monotonic_ns is None:
+            self.start_monotonic_ns = int(first_ns)
+        live = abs(self.start_monotonic_ns - time.monotonic_ns()) < self.LIVE_CLOCK_NS
+        meta = {"start_monotonic_ns": str(self.start_monotonic_ns), "start_unix_ns": str(time.time_ns()),
+                "clock": "monotonic" if live else "file", "format": "mocapd-recording-1"}
+        meta.update(self._extra_meta)
         try:
-            data = json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
+            self._w.add_metadata("mocapd", meta)
+        except OSError as e:
+            raise RecordingError(f"writing {self.path}: {e}") from e
+        self._meta_written = True
+        pending, self._untimed_calibration = self._untimed_calibration, None
+        if pending is not None:  # the calibration given before any time was known
+            self._write_calibration_locked(pending, int(first_ns))
+
+    def _encode(self, topic: str, payload: dict) -> bytes:
+        try:
+            return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode()
         except (TypeError, ValueError) as e:  # a NaN or foreign value a payload builder let through
             raise RecordingError(f"recording {self.path}: cannot encode a message on {topic}: {e}") from e
+
+    def _write(self, topic: str, schema: str, payload: dict, t_ns: int) -> None:
+        data = self._encode(topic, payload)
         with self._lock:
             if self._closed:
                 raise RecordingError(f"recording {self.path} is closed")
-            try:
-                ch = self._channel(topic, schema)
-                self._w.add_message(ch, log_time=int(t_ns), data=data, publish_time=int(t_ns))
-            except OSError as e:
-                raise RecordingError(f"writing {self.path}: {e}") from e
-            self.counts[topic] += 1
-            now = time.monotonic()
-            if self._pending_since is None:
-                self._pending_since = now
-            elif now - self._pending_since >= self.cfg.chunk_seconds:
-                self._flush_locked()
+            self._write_metadata_locked(t_ns)
+            self._add_locked(topic, schema, data, t_ns)
+
+    def _add_locked(self, topic: str, schema: str, data: bytes, t_ns: int) -> None:
+        try:
+            ch = self._channel(topic, schema)
+            self._w.add_message(ch, log_time=int(t_ns), data=data, publish_time=int(t_ns))
+        except OSError as e:
+            raise RecordingError(f"writing {self.path}: {e}") from e
+        self._last_ns = int(t_ns) if self._last_ns is None else max(self._last_ns, int(t_ns))
+        self.counts[topic] += 1
+        now = time.monotonic()
+        if self._pending_since is None:
+            self._pending_since = now
+        elif now - self._pending_since >= self.cfg.chunk_seconds:
+            self._flush_locked()
+
+    def _write_calibration_locked(self, cams: dict[str, CameraModel], ts: int) -> None:
+        self._add_locked(TOPIC_CALIBRATION, "mocapd.Calibration",
+                         self._encode(TOPIC_CALIBRATION, calibration_payload(cams)), ts)
+        for name, c in cams.items():
+            self._camera_info[name] = c
+            topic = camera_info_topic(name)
+            self._add_locked(topic, "foxglove.CameraCalibration", self._encode(topic, camera_info_payload(c, ts)), ts)
 
     def _flush_locked(self) -> None:
         self._w.flush()
@@ -412,12 +463,24 @@ class McapRecorder:
                              "data": base64.b64encode(png.tobytes()).decode("ascii")}, ts)
 
     def write_calibration(self, cams: dict[str, CameraModel], timestamp_ns: int | None = None) -> None:
-        """The rig on ``/calibration`` and each camera on ``/<camera>/calibration``."""
-        ts = time.monotonic_ns() if timestamp_ns is None else timestamp_ns
-        self._write(TOPIC_CALIBRATION, "mocapd.Calibration", calibration_payload(cams), ts)
-        for name, c in cams.items():
-            self._camera_info[name] = c
-            self._write(camera_info_topic(name), "foxglove.CameraCalibration", camera_info_payload(c, ts), ts)
+        """The rig on ``/calibration`` and each camera on ``/<camera>/calibration``.
+
+        Without ``timestamp_ns`` it takes the recording's time: the latest message's,
+        or, before any message, the first message's (it is still written first), so a
+        replay's recording stays on the file's clock."""
+        with self._lock:
+            if self._closed:
+                raise RecordingError(f"recording {self.path} is closed")
+            if timestamp_ns is None:
+                if not self._meta_written and self.start_monotonic_ns is None:
+                    self._untimed_calibration = dict(cams)
+                    self._camera_info.update(cams)  # frames need not repeat it
+                    return
+                ts = self._last_ns if self._last_ns is not None else self.start_monotonic_ns
+            else:
+                ts = int(timestamp_ns)
+            self._write_metadata_locked(ts)
+            self._write_calibration_locked(cams, ts)
 
     def write_keypoints(self, kp: Keypoints2p5D) -> None:
         self._write(keypoints_topic(kp.camera), "mocapd.Keypoints2p5D", {
@@ -471,6 +534,7 @@ class McapRecorder:
             self._closed = True
             self._stop.set()
             try:
+                self._write_metadata_locked(time.monotonic_ns())  # a recording without a message
                 self._w.finish()
                 self._f.close()
             except OSError as e:
@@ -716,6 +780,7 @@ class Recording:
     calibration: dict = field(default_factory=dict)
     topics: Counter = field(default_factory=Counter)
     report: ScanReport = field(default_factory=ScanReport)
+    first_ns: int | None = None  # the earliest message time
 
     @property
     def lost_bytes(self) -> int:
@@ -739,8 +804,14 @@ class Recording:
 
     @property
     def start_ns(self) -> int | None:
+        """The start on the messages' clock: the stored ``start_monotonic_ns``, unless it lies
+        more than a second after the earliest message (files ``mocapd replay`` wrote with a
+        wall-clock start and file-time messages): then the earliest message's time."""
         m = self.report.metadata.get("mocapd", {})
-        return int(m["start_monotonic_ns"]) if "start_monotonic_ns" in m else None
+        start = int(m["start_monotonic_ns"]) if "start_monotonic_ns" in m else None
+        if start is not None and self.first_ns is not None and start - self.first_ns > START_SLACK_NS:
+            return self.first_ns
+        return start
 
 
 def read_calibration(path: str | Path) -> dict[str, CameraModel]:
@@ -787,6 +858,7 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
     masks: dict[tuple[str, int], np.ndarray] = {}
     for m in scan:
         rec.topics[m.topic] += 1
+        rec.first_ns = m.log_time_ns if rec.first_ns is None else min(rec.first_ns, m.log_time_ns)
         p = m.payload
         parts = m.topic.strip("/").split("/")
         if m.topic == TOPIC_CALIBRATION:
@@ -832,6 +904,6 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
     return rec
 
 
-__all__ = ["McapRecorder", "Recording", "RecordedMessage", "ScanReport", "SCHEMAS", "iter_recording",
+__all__ = ["START_SLACK_NS", "McapRecorder", "Recording", "RecordedMessage", "ScanReport", "SCHEMAS", "iter_recording",
            "read_recording", "read_calibration", "recording_cameras", "image_topic", "keypoints_topic", "depth_topic",
            "mask_topic", "camera_info_topic"]

@@ -310,3 +310,68 @@ def test_slow_video_at_recorded_timing_is_not_a_failing_camera(tmp_path):
         stats = cam.stats
     assert got == [0, 1, 2, 3]
     assert stats.failures == 0 and stats.reconnects == 0
+
+
+def _noisy_video(path, n: int, fps: float = 30.0):
+    """An MJPG AVI of ``n`` noisy frames (each a few kB: a cut lands inside the frames)."""
+    import cv2
+
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write video")
+    rng = np.random.default_rng(3)
+    for _ in range(n):
+        vw.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    vw.release()
+    return path
+
+
+@pytest.mark.parametrize("what", ["cut_before_index", "text", "no_frame"])
+def test_undecodable_video_fails_open_at_once(tmp_path, what):
+    """A file does not come back like an unplugged camera: no retry for open_timeout_s, and
+    a file that opens but holds no decodable frame fails at open, not on every read."""
+    import cv2
+
+    from mocapd.daemon.errors import DeviceNotAvailable
+
+    path = tmp_path / "bad.mp4"
+    if what == "cut_before_index":  # mp4 keeps its index (moov) at the end: a cut loses it
+        vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
+        if not vw.isOpened():
+            pytest.skip("this OpenCV build cannot write mp4")
+        for i in range(30):
+            vw.write(np.full((48, 64, 3), 8 * i, np.uint8))
+        vw.release()
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    elif what == "text":
+        path.write_text("not a video\n" * 50)
+    else:  # the AVI's header and nothing after it
+        path = _noisy_video(tmp_path / "bad.avi", 20)
+        data = path.read_bytes()
+        path.write_bytes(data[: data.index(b"movi") + 4])
+    cam = open_camera(CameraConfig(name="v", kind="video", path=str(path), realtime=False, open_timeout_s=3.0))
+    t0 = time.monotonic()
+    with pytest.raises(DeviceNotAvailable, match="bad") as ei:
+        cam.open()
+    assert time.monotonic() - t0 < 1.0                     # not after open_timeout_s of retries
+    assert "cannot be opened" in str(ei.value) and cam.stats.open_attempts == 1
+    cam.close()
+
+
+def test_video_cut_short_plays_what_decodes_and_says_where_it_stopped(tmp_path, caplog):
+    whole = _noisy_video(tmp_path / "whole.avi", 40)
+    cut = tmp_path / "cut.avi"
+    data = whole.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    got = {}
+    for p in (whole, cut):
+        with open_camera(CameraConfig(name=p.stem, kind="video", path=str(p), realtime=False)) as cam:
+            n = 0
+            while cam.read(1.0) is not None:
+                n += 1
+            assert cam.at_end
+            got[p.stem] = (n, cam.incomplete)
+    assert got["whole"] == (40, None)
+    n, note = got["cut"]
+    assert 5 < n < 40 and f"after {n} of 40 frames" in note and "cut.avi" in note
+    assert sum("decoding stopped" in r.getMessage() for r in caplog.records) == 1

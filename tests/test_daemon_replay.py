@@ -257,3 +257,182 @@ def test_recording_masks_are_computed_and_recorded_only_when_asked(tmp_path, mas
         assert 0 < m.mean() < 1 and set(np.unique(m)) <= {0.0, 1.0}
     else:
         assert "/cam0/mask" not in rec.topics and all(k.mask is None for k in kps)
+
+
+# ------------------------------------------------------------------ bad inputs, --max-frames, outputs
+def _noisy_avi(path, n, fps=30.0):
+    import cv2
+
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write video")
+    rng = np.random.default_rng(5)
+    for _ in range(n):
+        vw.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    vw.release()
+    return path
+
+
+def _in_thread(fn, timeout_s):
+    """fn() on a daemon thread: (result, exception), or a failure when it runs past timeout_s
+    (the bug this guards against was a replay that never ended)."""
+    import threading
+
+    out = {}
+
+    def run():
+        try:
+            out["value"] = fn()
+        except BaseException as e:  # noqa: BLE001 - handed to the test
+            out["error"] = e
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(timeout_s)
+    assert not t.is_alive(), f"still running after {timeout_s} s"
+    return out.get("value"), out.get("error")
+
+
+def _real_video_components(rig):
+    from mocapd.drivers.cameras import open_camera
+
+    comp = make_components(rig, [FakeSink(queue_len=100)])
+    comp.open_camera = open_camera
+    return comp
+
+
+@pytest.mark.parametrize("what", ["truncated_mp4", "text"])
+def test_replay_of_an_undecodable_video_fails_with_a_clear_error(tmp_path, what):
+    import cv2
+
+    from mocapd.daemon.errors import MocapError
+
+    path = tmp_path / "bad.mp4"
+    if what == "truncated_mp4":
+        vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
+        if not vw.isOpened():
+            pytest.skip("this OpenCV build cannot write mp4")
+        for i in range(30):
+            vw.write(np.full((48, 64, 3), 8 * i, np.uint8))
+        vw.release()
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    else:
+        path.write_text("hello\n")
+    cfg = replay_config([path], outputs=False)
+    _, err = _in_thread(lambda: run_replay(cfg, fast=True, components=_real_video_components(FakeRig())), 20)
+    assert isinstance(err, MocapError) and "bad.mp4" in str(err) and "cannot" in str(err)
+
+
+def test_a_file_source_that_cannot_open_ends_the_pipeline_instead_of_retrying(tmp_path):
+    """The pipeline's own guard (also for `mocapd run` with file cameras): a live device is
+    retried, a file that does not open is reported once and its camera ends."""
+    from mocapd.daemon.pipeline import Pipeline
+
+    path = tmp_path / "bad.mp4"
+    path.write_text("hello\n")
+    cfg = replay_config([path], outputs=False)
+    pipe = Pipeline(cfg, _real_video_components(FakeRig()), lossless=True, data_time=True)
+    pipe.start()
+    try:
+        assert pipe.wait_done(10.0)
+        assert set(pipe.source_errors) == {"bad"} and "cannot be decoded" in pipe.source_errors["bad"]
+        assert pipe.stats()["cameras"]["bad"]["failures"] == 1
+    finally:
+        pipe.stop(2.0)
+
+
+def test_replay_of_a_cut_video_replays_what_decodes_and_says_where_it_stopped(tmp_path):
+    from mocapd.daemon.replay import summary_rows
+
+    whole = _noisy_avi(tmp_path / "whole.avi", 40)
+    cut = tmp_path / "cut.avi"
+    data = whole.read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    cfg = replay_config([cut], outputs=False)
+    run, err = _in_thread(lambda: run_replay(cfg, fast=True, components=_real_video_components(FakeRig())), 30)
+    assert err is None
+    assert 5 < run.frames < 40
+    note = run.extra["incomplete"]["cut"]
+    assert f"after {run.frames} of 40 frames" in note
+    assert any(k == "cut ended early" and v == note for k, v in summary_rows(run))
+
+
+@pytest.mark.parametrize("n_cams", [1, 2])
+def test_max_frames_is_the_same_n_for_poses_sinks_and_recording(tmp_path, n_cams):
+    from mocapd.drivers.recording import McapRecorder, read_recording
+
+    rig = FakeRig(fps=60, n_frames=50, file_time=True)
+    cfg = replay_config(_videos(tmp_path, n_cams), outputs=False)
+    calib = calibration_for([c.name for c in cfg.cameras]) if n_cams > 1 else None
+    sink = FakeSink(queue_len=100)
+    comp = make_components(rig, [sink], recorder=McapRecorder)
+    run = run_replay(cfg, fast=True, calibration=calib, components=comp, max_frames=5,
+                     out_recording=tmp_path / "r.mcap")
+    assert run.frames == 5 and [r.seq for r in run.results] == [1, 2, 3, 4, 5]
+    assert sink.submitted == 5
+    rec = read_recording(tmp_path / "r.mcap")
+    assert rec.topics["/pose"] == 5 and rec.topics["/keypoints3d"] == 5
+    assert all(len(rec.frames[c.name]) == 5 and len(rec.keypoints[c.name]) == 5 for c in cfg.cameras)
+
+
+def test_max_frames_counts_frame_sets_when_views_do_not_pair_up(tmp_path):
+    """Views 25 ms apart at 20 fps never form one set: N frames per camera make 2N sets; the
+    sinks and the recording's poses still stop at the N-th set, as the pose file does."""
+    import dataclasses
+
+    from mocapd.drivers.recording import McapRecorder, read_recording
+
+    rig = FakeRig(fps=20, n_frames=50, file_time=True)
+
+    class Shifted:
+        def __init__(self, cam, shift_ns):
+            self.cam, self.shift = cam, shift_ns
+
+        def read(self, timeout):
+            f = self.cam.read(timeout)
+            return None if f is None else dataclasses.replace(f, timestamp_ns=f.timestamp_ns + self.shift)
+
+        def __getattr__(self, k):
+            return getattr(self.cam, k)
+
+    cfg = replay_config(_videos(tmp_path, 2), outputs=False)
+    sink = FakeSink(queue_len=100)
+    comp = make_components(rig, [sink], recorder=McapRecorder)
+    comp.open_camera = lambda c, m=None: Shifted(rig.open_camera(c, m), 25_000_000 if c.name == "cam1" else 0)
+    run = run_replay(cfg, fast=True, calibration=calibration_for(["cam0", "cam1"]), components=comp,
+                     max_frames=6, out_recording=tmp_path / "r.mcap")
+    assert run.frames == 6 and [r.seq for r in run.results] == list(range(1, 7))
+    posed = sum(r.pose is not None for r in run.results)
+    assert posed > 0 and sink.submitted == posed      # the poses of those 6 sets, no more
+    rec = read_recording(tmp_path / "r.mcap")
+    assert rec.topics["/pose"] == posed and rec.topics["/keypoints3d"] <= 6
+    assert all(len(v) <= 6 for v in rec.frames.values())
+
+
+@pytest.mark.parametrize("option", ["--out-poses", "--out-recording"])
+def test_unwritable_output_paths_fail_before_the_replay_starts(tmp_path, option, capsys, monkeypatch):
+    from mocapd.daemon import cli
+    from mocapd.daemon import replay as replay_mod
+
+    started = []
+    monkeypatch.setattr(replay_mod, "run_replay", lambda *a, **k: started.append(1))
+    vid = _videos(tmp_path, 1)[0]
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    bad = str(blocker / "sub" / "out.x")               # under a file: cannot be made
+    args = ["replay", str(vid), "--out-poses", str(tmp_path / "p.npz")]
+    args += ["--out-recording", bad] if option == "--out-recording" else []
+    if option == "--out-poses":
+        args[3] = bad
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert f"{option} {bad}: cannot write there" in err and "Traceback" not in err
+    assert not started
+
+
+def test_pose_file_that_cannot_be_written_is_a_clear_error(tmp_path):
+    from mocapd.daemon.errors import MocapError
+
+    (tmp_path / "file").write_text("")
+    with pytest.raises(MocapError, match="cannot write"):
+        save_npz_deterministic(tmp_path / "file" / "p.npz", {"a": np.zeros(2)})

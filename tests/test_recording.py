@@ -298,3 +298,68 @@ def test_non_finite_scalars_are_null_and_come_back_as_nan(tmp_path):
     assert got[1].scale == pose(6, 2).scale
     assert np.isnan(r.keypoints["a"][0].presence)
     assert sum(1 for _ in iter_recording(path, {"/skeleton"})) == 1  # only the finite pose has joint frames
+
+
+# ------------------------------------------------------------- the start and the messages' clock
+def _file_time_frames(frames, t0_ns=0):
+    import dataclasses
+
+    return [dataclasses.replace(f, timestamp_ns=t0_ns + i * 33_333_333) for i, f in enumerate(frames)]
+
+
+def _replayed_pts(path):
+    with open_camera(CameraConfig(name="a", kind="mcap", path=str(path), realtime=False)) as cam:
+        got = []
+        while (f := cam.read(1.0)) is not None:
+            got.append(f.meta["pts_ns"])
+    return got
+
+
+def test_start_is_on_the_clock_of_the_messages(tmp_path, frames):
+    """`mocapd replay --out-recording` stamps messages with the file's time (from 0): the
+    stored start and an untimed calibration follow that clock, not the wall clock, so
+    replaying the recording starts at 0 again; a live recording keeps monotonic time."""
+    path = tmp_path / "replayed.mcap"
+    cams = {"a": frames[0].camera_model}
+    with McapRecorder(path) as rec:
+        rec.write_calibration(cams)                    # no time given, before any message
+        for f in _file_time_frames(frames):
+            rec.write_frame(f)
+        assert rec.start_monotonic_ns == 0
+    r = read_recording(path)
+    meta = r.metadata["mocapd"]
+    assert meta["start_monotonic_ns"] == "0" and meta["clock"] == "file" and int(meta["start_unix_ns"]) > 0
+    assert r.start_ns == 0
+    msgs = list(iter_recording(path))
+    assert msgs[0].topic == "/calibration" and msgs[0].log_time_ns == 0      # still written first
+    assert read_calibration(path)["a"].size_wh == cams["a"].size_wh
+    assert _replayed_pts(path) == [i * 33_333_333 for i in range(5)]
+
+    live = tmp_path / "live.mcap"
+    with McapRecorder(live) as rec:
+        for f in frames:                               # the synthetic camera: monotonic time
+            rec.write_frame(f)
+    m = read_recording(live)
+    assert m.start_ns == frames[0].timestamp_ns and m.metadata["mocapd"]["clock"] == "monotonic"
+    assert _replayed_pts(live)[0] == 0
+
+
+def test_a_wall_clock_start_with_file_time_messages_reads_from_the_first_message(tmp_path, frames, caplog):
+    """Recordings written by replay before the fix: the start is the recorder's monotonic
+    time, the frames are at file time (from 0). Reading takes the first message's time."""
+    path = tmp_path / "old.mcap"
+    with McapRecorder(path, start_ns=time.monotonic_ns() + 5_000_000_000) as rec:
+        rec.write_calibration({"a": frames[0].camera_model})      # at the (wall-clock) start
+        for f in _file_time_frames(frames):
+            rec.write_frame(f)
+    r = read_recording(path)
+    assert int(r.metadata["mocapd"]["start_monotonic_ns"]) > 5_000_000_000
+    assert r.start_ns == 0
+    assert _replayed_pts(path) == [i * 33_333_333 for i in range(5)]
+    assert any("not on the frames' clock" in rec.getMessage() for rec in caplog.records)
+    # a camera that starts late in a consistent recording keeps its offset
+    late = tmp_path / "late.mcap"
+    with McapRecorder(late, start_ns=0) as rec:
+        for f in _file_time_frames(frames, t0_ns=400_000_000):
+            rec.write_frame(f)
+    assert read_recording(late).start_ns == 0 and _replayed_pts(late)[0] == 400_000_000

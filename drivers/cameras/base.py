@@ -128,6 +128,10 @@ class CameraSource(abc.ABC):
     kind: ClassVar[str] = "?"
     #: whether identical pixels count as stale when no device timestamp is given
     detect_identical_frames: ClassVar[bool] = True
+    #: whether a failed open is worth retrying: a device may come back (unplugged, busy),
+    #: a file that is missing or does not decode will not; False makes :meth:`open` fail at
+    #: once and tells the pipeline that this source is finished, not down
+    retry_open: ClassVar[bool] = True
 
     def __init__(self, cfg: CameraConfig, camera_model: CameraModel | None = None):
         self.cfg = cfg
@@ -187,7 +191,8 @@ class CameraSource(abc.ABC):
     def open(self) -> CameraSource:
         """Open the device, retrying with back-off for at most ``open_timeout_s``.
 
-        Raises DeviceNotAvailable (with the last reason) when it never opens."""
+        Raises DeviceNotAvailable (with the last reason) when it never opens; a source
+        that is not worth retrying (``retry_open`` false: a file) raises at the first failure."""
         with self._lock:
             if self._closed:
                 raise DeviceError(f"camera {self.name}: already closed")
@@ -200,6 +205,8 @@ class CameraSource(abc.ABC):
                     self._attempt_open()
                     return self
                 except (DeviceNotAvailable, DeviceIOError) as e:
+                    if not self.retry_open:
+                        raise DeviceNotAvailable(f"camera {self.name} ({self.kind}) cannot be opened: {e}") from e
                     left = deadline - time.monotonic()
                     if left <= 0:
                         raise DeviceNotAvailable(

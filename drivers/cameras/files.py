@@ -9,10 +9,17 @@ timing); with ``realtime = false`` as fast as the reader asks, still stamped
 on the same timeline, so several files of one take stay in step for the
 frame grouper. ``loop = true`` starts again at the end and keeps the timeline
 running.
+
+A file that is missing or does not decode (not a video, cut off before its index, no
+frame decodes) fails ``open()`` at once with DeviceNotAvailable (``retry_open`` is
+false: a file does not come back like an unplugged camera). A video that decodes only
+in part plays what decodes; at its end ``incomplete`` says where it stopped (fewer
+frames than the container announces) and a warning is logged once.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from pathlib import Path
@@ -25,6 +32,8 @@ from mocapd.drivers.cameras import cv2_capture
 from mocapd.drivers.cameras.base import CameraSource, EndOfStream, RawFrame
 
 IMAGE_SUFFIXES = cv2_capture.IMAGE_SUFFIXES
+
+log = logging.getLogger("mocapd.cameras")
 
 
 class _SharedEpoch:
@@ -64,6 +73,8 @@ class _TimelineSource(CameraSource):
 
     def __init__(self, cfg, camera_model=None):
         super().__init__(cfg, camera_model)
+        #: why the source ended before the end its file announces (None: it did not)
+        self.incomplete: str | None = None
         self._t0: int | None = None
         self._loop_offset_ns = 0
         self._last_pts_ns = 0
@@ -122,22 +133,36 @@ class _TimelineSource(CameraSource):
 
 
 class VideoFileCamera(_TimelineSource):
-    """A video file decoded by OpenCV; ``path`` is the file."""
+    """A video file decoded by OpenCV; ``path`` is the file.
+
+    ``open()`` decodes the first frame, so a file that opens but holds no decodable
+    frame fails there (DeviceNotAvailable), not on every read."""
 
     kind = "video"
+    retry_open = False
 
     def __init__(self, cfg, camera_model=None):
         super().__init__(cfg, camera_model)
         self._reader: cv2_capture.VideoReader | None = None
+        self._first: tuple[int, int, np.ndarray] | None = None
         self._fps = cfg.fps
         self.frame_count: int | None = None
 
     def _open_internal(self) -> None:
         if self._reader is not None:
             return
-        self._reader = cv2_capture.VideoReader(self.cfg.path, default_fps=self.cfg.fps)
-        self._fps = self._reader.fps
-        self.frame_count = self._reader.frame_count
+        reader = cv2_capture.VideoReader(self.cfg.path, default_fps=self.cfg.fps)
+        try:
+            first = reader.read()
+        except DeviceIOError as e:
+            reader.close()
+            raise DeviceNotAvailable(f"{e}") from e
+        if first is None:
+            reader.close()
+            raise DeviceNotAvailable(f"video {self.cfg.path}: no decodable frame")
+        self._reader, self._first = reader, first
+        self._fps = reader.fps
+        self.frame_count = reader.frame_count
 
     def _frame_period_ns(self) -> int:
         return int(round(1e9 / self._fps))
@@ -145,14 +170,28 @@ class VideoFileCamera(_TimelineSource):
     def _next_image(self):
         if self._reader is None:
             raise DeviceIOError(f"camera {self.name}: not open")
-        try:
-            r = self._reader.read()
-        except DeviceIOError as e:
-            raise DeviceIOError(f"camera {self.name}: {e}") from e
+        r, self._first = self._first, None
         if r is None:
+            try:
+                r = self._reader.read()
+            except DeviceIOError as e:
+                raise DeviceIOError(f"camera {self.name}: {e}") from e
+        if r is None:
+            self._check_complete()
             raise EndOfStream()
         i, pts, img = r
         return img, pts, {"index": i}
+
+    def _check_complete(self) -> None:
+        """At the end: fewer frames decoded than the container announces means the file is
+        cut off or corrupt from there on (one frame short is tolerated: OpenCV's count is
+        an estimate for some containers)."""
+        n, total = self._reader.index, self.frame_count
+        if self.loops or self.incomplete is not None or total is None or n >= total - 1:
+            return
+        self.incomplete = (f"video {self.cfg.path}: decoding stopped after {n} of {total} frames "
+                           f"(the file is cut off or corrupt from frame {n} on)")
+        log.warning("camera %s: %s", self.name, self.incomplete)
 
     def _rewind(self) -> None:
         self._close_internal()
@@ -160,6 +199,7 @@ class VideoFileCamera(_TimelineSource):
 
     def _close_internal(self) -> None:
         reader, self._reader = self._reader, None
+        self._first = None
         if reader is not None:
             reader.close()
 
@@ -168,6 +208,7 @@ class ImageFolderCamera(_TimelineSource):
     """A folder of images in name order, one frame per image at ``fps``."""
 
     kind = "images"
+    retry_open = False
 
     def __init__(self, cfg, camera_model=None):
         super().__init__(cfg, camera_model)

@@ -5,8 +5,12 @@ order, with the depth frames of ``/<name>/depth`` when they are there, and the
 camera's calibration from ``/calibration`` unless the rig gives one. Frame
 times keep the recording's spacing: ``pts`` = recorded time − the recording's
 start, on the shared file timeline (see ``files._TimelineSource``), so the
-cameras of one recording stay in step. A truncated recording plays up to its
-last whole chunk and logs what was lost once.
+cameras of one recording stay in step. The start is the ``mocapd`` metadata's
+``start_monotonic_ns``; one that lies more than ``START_SLACK_NS`` (1 s) after this
+camera's first frame is not on the messages' clock (recordings that ``mocapd replay``
+wrote before the recorder took its start from the first message: a wall-clock start
+with file-time frames), so the first frame's time is the start instead. A truncated
+recording plays up to its last whole chunk and logs what was lost once.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from mocapd.daemon.errors import DeviceNotAvailable, RecordingError
 from mocapd.drivers.cameras.base import EndOfStream
 from mocapd.drivers.cameras.files import _TimelineSource
 from mocapd.drivers.recording import (
+    START_SLACK_NS,
     TOPIC_CALIBRATION,
     decode_calibration,
     decode_image,
@@ -37,6 +42,7 @@ class McapCamera(_TimelineSource):
     """One camera of a recording."""
 
     kind = "mcap"
+    retry_open = False
 
     def __init__(self, cfg, camera_model=None):
         super().__init__(cfg, camera_model)
@@ -63,7 +69,7 @@ class McapCamera(_TimelineSource):
         except RecordingError as e:
             raise DeviceNotAvailable(f"camera {self.name}: {e}") from e
         meta = self._scan.report.metadata.get("mocapd", {})
-        if "start_monotonic_ns" in meta:
+        if "start_monotonic_ns" in meta and self._start_ns is None:  # a rewind keeps the start it found
             self._start_ns = int(meta["start_monotonic_ns"])
 
     def _next_msg(self):
@@ -97,6 +103,11 @@ class McapCamera(_TimelineSource):
                 if mm.shape[:2] == img.shape[:2]:
                     depth = mm.astype(np.float32) * 1e-3
             if self._start_ns is None:
+                self._start_ns = t_rec
+            elif self._last_rec_ns is None and self._start_ns - t_rec > START_SLACK_NS:
+                log.warning("camera %s: recording %s stores a start %.3f s after its first frame "
+                            "(not on the frames' clock): playing from the first frame",
+                            self.name, self.cfg.path, (self._start_ns - t_rec) * 1e-9)
                 self._start_ns = t_rec
             self._last_rec_ns = t_rec
             self._pending_depth = depth
