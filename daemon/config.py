@@ -222,7 +222,7 @@ class OutputConfig(Section):
     status_period_s: float = Field(
         0.5, ge=0, le=10, description="dynamixel: read every servo's Hardware Error Status this often; a hardware "
         "error or status_misses silent reads in a row is a device fault (reported, reconnected); 0 = send only")
-    status_timeout_ms: float = Field(10.0, gt=0, le=200, description="dynamixel: wait this long for the replies")
+    status_timeout_ms: float = Field(10.0, gt=0, le=200, description="dynamixel: wait at least this long for the replies (longer when their wire time is)")
     status_misses: int = Field(3, ge=1, le=100, description="dynamixel: silent reads in a row that make a fault")
     hardware_error_address: int = Field(
         70, ge=0, lt=65536, description="dynamixel: Hardware Error Status address (X series 70)")

@@ -235,6 +235,7 @@ class HardwareSink(Sink):
         self._connected_at = 0.0
         self._backoff = 0.1
         self._next_input_poll = 0.0
+        self._estop_tried = -1  # the latch generation an immediate safe-off connection was tried for
         self.last_command: np.ndarray | None = None
         b = driver.budget()
         self.budget = b
@@ -274,8 +275,10 @@ class HardwareSink(Sink):
         self.connected, self._connected_at = True, now
         self.reconnects += 1
         self._off_applied = self.latch.tripped
-        # the device may have power-cycled: start again from neutral with the ramp
-        self.safety.reset(now)
+        # first connection: from neutral, ramped. After a fault: from the last command sent, which
+        # the device holds (or, power-cycled, goes back to at its first command), ramped, so the
+        # slew limit holds across the reconnect too (neutral was a jump of up to the full range)
+        self.safety.reset(now, start_from=self.last_command)
 
     def _lost(self, e: Exception, now: float) -> None:
         self._error(e)
@@ -300,7 +303,11 @@ class HardwareSink(Sink):
             self.safety.update(cmds, pose.tracking, now)
             self.processed += 1
         self._poll_estop_input(now)
-        if not self.connected and now >= self._next_retry:
+        # an e-stop while the link is down (waiting out a fault's back-off) does not wait for the
+        # next retry: one connection attempt at once carries the safe-off (_connect under the latch)
+        estop_now = self.latch.tripped and self._estop_tried != self.latch.generation
+        if not self.connected and (now >= self._next_retry or estop_now):
+            self._estop_tried = self.latch.generation if self.latch.tripped else self._estop_tried
             self._connect(now)
         out = self.safety.step(now)
         if not self.connected:

@@ -183,3 +183,45 @@ def test_status_reads_off_sends_only(bus):
         assert bus.sync_reads == 0 and s.stats()["errors"] == 0
     finally:
         s._shutdown(0.1)
+
+
+class WireSpeedServoBus(FakeServoBus):
+    """Replies as a real chain does at ``baud``: each status packet after the 500 us factory
+    return delay and at 10 bits a byte on the wire, one servo after the other."""
+
+    def __init__(self, ids, baud):
+        self.byte_s = 10.0 / baud
+        super().__init__(ids)
+
+    def _handle(self, inst, p):
+        if inst != dynamixel.SYNC_READ:
+            return super()._handle(inst, p)
+        self.sync_reads += 1
+        n = int.from_bytes(p[2:4], "little")
+        for i in p[4:]:
+            pkt = dynamixel.status(i, 0, bytes(n))
+            time.sleep(500e-6 + len(pkt) * self.byte_s)
+            os.write(self.master, pkt)
+
+
+def test_status_reads_wait_for_the_replies_at_the_factory_baud_rate():
+    """Six servos at 57600 baud need ~16 ms to answer a Sync Read: the driver waits for them
+    (not the 10 ms of status_timeout_ms) and counts every reply to this read, not late ones of
+    the last (those were taken as current, and the next command went out into the replies)."""
+    ids = [1, 2, 3, 4, 5, 6]
+    bus = WireSpeedServoBus(ids, 57600)
+    cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=57600, channels=channels("dynamixel", 6),
+                       ramp_s=0.1, status_period_s=0.2)  # status_timeout_ms: the default 10 ms
+    s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+    try:
+        assert s.driver.status_wait_s(6) == pytest.approx(1.5 * 6 * (120 / 57600 + 500e-6) + 5e-3)
+        t = 0.0
+        for _ in range(4):  # four reads, each answered in full before the sink goes on
+            reads = bus.sync_reads
+            t = run(s, t, 0.2)
+            assert wait_for(lambda r=reads: bus.sync_reads == r + 1)
+            assert s.driver._misses == dict.fromkeys(ids, 0), s.driver._misses
+        assert s.stats()["errors"] == 0 and s.stats()["connected"]
+    finally:
+        s._shutdown(0.1)
+        bus.close()

@@ -575,3 +575,75 @@ def test_spy_url_hexdumps_the_wire_of_a_tty(tmp_path):
         os.close(master)
         os.close(slave)
     assert "84 02 70 2e" in dump.read_text().lower()
+
+
+def _lose_the_port(s, now):
+    """A write fault, as a vanished USB adapter gives (the sink closes and backs off)."""
+    from mocapd.daemon.errors import DeviceIOError
+
+    s._lost(DeviceIOError("write failed: [Errno 5] Input/output error"), now)
+
+
+def test_a_reconnect_resumes_from_the_last_command_within_the_slew_limit():
+    """After a device fault the output starts again where it was, ramped: it went back to
+    neutral in one tick (an ODrive at 2 turns was sent 0, a servo at 2000 us was sent 1000)."""
+    chans = [c.model_copy(update={"max_speed": 1500.0}) for c in channels("maestro", 2)]  # us/s
+    s = hw_sink("maestro", chans=chans, rate_hz=50, ramp_s=0.1)
+    bent = make_pose(np.full((24, 3), 0.7))
+    t = 0.0
+    for _ in range(200):  # 4 s: well past the ramp, at the target
+        s.submit(bent)
+        s._tick(t)
+        t += 0.02
+    before = s.last_command.copy()
+    assert np.abs(before - s.retarget.neutral).max() > 100  # far from neutral
+    _lose_the_port(s, t)
+    drain(s)
+    t += 0.2  # the 0.1 s back-off is over
+    s.submit(bent)
+    s._tick(t)
+    assert s.connected and s.reconnects == 2
+    step = np.abs(s.last_command - before).max()
+    assert step <= 1500.0 * 0.025 + 1e-6  # one tick's slew (max_dt 2.5 periods), not a jump to neutral
+    frames = decode_compact(drain(s), speeds={})
+    assert frames and max(abs(v - b) for v, b in zip(frames[-1].values(), before, strict=True)) <= 37.5 + 0.25
+    s.driver.close()
+
+
+def test_an_estop_during_the_back_off_sends_the_safe_off_at_once():
+    """The link is down after a fault and the next retry is seconds away: an e-stop then does
+    not wait for it (actuators stayed powered up to 5 s)."""
+    s = hw_sink("maestro", 2, rate_hz=50)
+    s._tick(0.0)
+    drain(s)
+    s._backoff = 5.0
+    _lose_the_port(s, 0.02)  # next retry at 5.02 s
+    assert not s.connected and s._next_retry > 5.0
+    s._tick(0.04)
+    assert not s.connected  # still waiting: no e-stop yet
+    s.latch.trip("operator")
+    s._tick(0.06)
+    assert s.connected and s.safe_offs == 0 and s._off_applied  # connected under the latch: safe-off
+    data = drain(s)
+    assert data == b"".join(bytes([0x84, int(i), 0, 0]) for i in s.driver.index)  # target 0: no pulses, only
+    s._tick(0.08)
+    assert drain(s) == b""
+    s.driver.close()
+
+
+def test_cubemars_limits_beyond_the_mit_ranges_are_config_errors():
+    """The MIT frame clamps to mit_ranges: a limit or gain beyond it would be sent as the range's
+    end while the safety layer believes it commanded more."""
+    from mocapd.daemon.errors import ConfigError
+
+    ch = channels("cubemars", 1)[0]
+    base = dict(kind="cubemars", port="v", interface="virtual")
+    wide = ch.model_copy(update={"min": -20.0, "max": 20.0})
+    with pytest.raises(ConfigError, match=r"min = -20 rad is beyond the MIT position range ±12.5"):
+        build_sinks([OutputConfig(**base, channels=[wide])])
+    with pytest.raises(ConfigError, match=r"mit_kp = 800 is beyond the firmware's range 0..500"):
+        build_sinks([OutputConfig(**base, channels=[ch], mit_kp=800.0)])
+    with pytest.raises(ConfigError, match=r"mit_kd = 6 is beyond"):
+        build_sinks([OutputConfig(**base, channels=[ch], mit_kd=6.0)])
+    (s,) = build_sinks([OutputConfig(**base, channels=[ch], mit_kp=500.0, mit_kd=5.0)])  # at the ends: fine
+    s.driver.close()

@@ -286,6 +286,11 @@ class Ssc32Driver(Driver):
         self.link.write(ssc32.servos_off(self.index))
 
 
+# Dynamixel X series factory Return Delay Time (register 9 = 250, 2 us units): a servo answers
+# this long after the instruction packet ends
+RETURN_DELAY_S = 500e-6
+
+
 class DynamixelDriver(Driver):
     kind = "dynamixel"
 
@@ -321,18 +326,30 @@ class DynamixelDriver(Driver):
         super().open()
         self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
 
+    def status_wait_s(self, n: int) -> float:
+        """How long a Sync Read of one byte from ``n`` servos may take to answer: each reply
+        (a 12-byte status packet, 10 bits a byte on the wire) after the factory Return Delay
+        Time of 500 us, with half of that again and 5 ms for the USB adapter's latency; at
+        least ``status_timeout_ms``. Sending before the replies are in would talk into them on
+        the half-duplex bus (6 servos at 57600 baud: 15.5 ms on the wire, 28 ms waited at
+        most). The wait ends with the last reply, so only a silent servo costs all of it."""
+        wire = n * (12 * 10 / self.baudrate + RETURN_DELAY_S)
+        return max(self.cfg.status_timeout_ms / 1000.0, 1.5 * wire + 5e-3)
+
     def poll_status(self, now):
         """Every ``status_period_s``: Sync Read of Hardware Error Status. A servo reporting a hardware
         error (it has switched its torque off), or silent for ``status_misses`` reads in a row, is a
-        device fault. Waits at most ``status_timeout_ms`` for the replies (a half-duplex bus)."""
+        device fault. Waits for the replies at most :meth:`status_wait_s` (a half-duplex bus),
+        after dropping any late reply to the previous read."""
         period = self.cfg.status_period_s
         if period <= 0 or now < self._next_status:
             return
         self._next_status = now + period
         ids = self.index.tolist()
+        self.link.read_available()  # whatever came late after the last read is stale: not this read's answer
         self.link.write(dynamixel.sync_read(self.cfg.hardware_error_address, 1, ids))
         got: dict[int, tuple[int, bytes]] = {}
-        buf, deadline = b"", time.monotonic() + self.cfg.status_timeout_ms / 1000.0
+        buf, deadline = b"", time.monotonic() + self.status_wait_s(len(ids))
         while len(got) < len(ids):
             buf += self.link.read_available()
             pkts, buf = dynamixel.split_packets(buf)
@@ -460,6 +477,23 @@ class CubemarsDriver(_CanDriver):
     def frames(self, commands):
         return [(int(i), cubemars.pack_command(float(v), 0.0, self.cfg.mit_kp, self.cfg.mit_kd, 0.0, self.ranges),
                  False) for i, v in zip(self.index, commands, strict=True)]
+
+    def validate(self) -> None:
+        """The MIT frame clamps each field to the firmware's range (``mit_ranges``): a channel
+        limit or gain beyond it would be sent as the range's end while the safety layer
+        believes it commanded more, so it is a ConfigError at load."""
+        super().validate()
+        r, name = self.ranges, self.cfg.sink_name
+        for c in self.channels:
+            for attr in ("min", "neutral", "max"):
+                v = float(getattr(c, attr))
+                if abs(v) > r.p_max:
+                    raise ConfigError(f"output {name}: channel {c.name!r} {attr} = {v:g} rad is beyond the MIT "
+                                      f"position range ±{r.p_max:g} rad (mit_ranges[0])")
+        for key, v, hi, k in (("mit_kp", self.cfg.mit_kp, r.kp_max, 3), ("mit_kd", self.cfg.mit_kd, r.kd_max, 4)):
+            if v > hi:
+                raise ConfigError(f"output {name}: {key} = {v:g} is beyond the firmware's range 0..{hi:g} "
+                                  f"(mit_ranges[{k}])")
 
     def enable(self):
         for i in self.index:
