@@ -552,7 +552,8 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     (pydantic), then, on every section and list entry that is valid on its own, the rules
     across keys (:func:`_check_cameras`, :func:`_check_outputs`) and the paths
     (``model.path`` and ``fitting.body`` always). ``check_files`` (default: when ``file``
-    is an existing file, whose folder relative paths resolve against) also checks what
+    is an existing file, whose folder relative paths resolve against; :func:`load_config`
+    asks only for ``run``, its reload and ``check-config``) also checks what
     the config names on disk, as ``mocapd run`` would use it: camera files,
     ``rig.calibration`` (read), ``recording.dir`` (when recording), DBC files, and builds
     each enabled hardware output's driver. ``user_keys``: ``data`` holds only the keys a
@@ -792,8 +793,14 @@ def _check_dbc(o: OutputConfig, loc: tuple, probs: _Problems) -> None:
             probs.add(loc + ("static_signals", s), f"message {msg.name} has no signal {s!r}")
 
 
-def load_config(path: str | Path | None = None) -> Config:
+def load_config(path: str | Path | None = None, *, check_files: bool = False) -> Config:
     """Read and validate a TOML config (``None`` = the shipped default).
+
+    ``check_files``: also check what the config names on disk as ``mocapd run`` would use
+    it (see :func:`validate_dict`); for ``run``, its SIGHUP reload and ``check-config``,
+    not for the verbs that read a section or two of the file (``fit``, ``replay`` and
+    ``demo`` with their own cameras, ``status``, ``refine``, ``warm``): a camera file or
+    recording folder those never touch must not stop them.
 
     Raises ConfigError (with file, line and dotted key per problem)."""
     if path is None:
@@ -812,4 +819,4 @@ def load_config(path: str | Path | None = None) -> Config:
         raise ConfigError(
             f"{p}: not valid TOML", [(str(p), int(m.group(1)) if m else None, "", str(e))]
         ) from e
-    return validate_dict(data, str(p), text, user_keys=True)
+    return validate_dict(data, str(p), text, check_files=check_files, user_keys=True)

@@ -213,7 +213,7 @@ class Service:
     def startup(self) -> None:
         """Load and validate the config (ConfigError names the key), start
         metrics, preview and the pipeline. READY=1 comes later, with the first frame."""
-        self.cfg = load_config(self.config_path)
+        self.cfg = load_config(self.config_path, check_files=True)
         if not self.cfg.cameras:
             raise ConfigError(f"{self.cfg.source}: cameras: at least one [[cameras]] entry is needed")
         if logging.getLogger().level != logging.DEBUG:
@@ -335,7 +335,7 @@ class Service:
     def reload(self) -> bool:
         """Re-read the config; apply it when it validates, else keep the old one."""
         try:
-            new = load_config(self.config_path)
+            new = load_config(self.config_path, check_files=True)
             if not new.cameras:
                 raise ConfigError(f"{new.source}: cameras: at least one [[cameras]] entry is needed")
         except ConfigError as e:

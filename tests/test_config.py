@@ -35,10 +35,10 @@ USER_FILES = {"replay.toml": "cameras[0].path"}
 @pytest.mark.parametrize("example", sorted((CONFIG_DIR / "examples").glob("*.toml")), ids=lambda p: p.name)
 def test_examples_validate(example):
     if example.name not in USER_FILES:
-        load_config(example)
+        load_config(example, check_files=True)  # as `mocapd run` loads it
         return
     with pytest.raises(ConfigError) as e:
-        load_config(example)
+        load_config(example, check_files=True)
     ((_f, _line, key, msg),) = e.value.problems
     assert key == USER_FILES[example.name] and "not found" in msg
 

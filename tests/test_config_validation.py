@@ -16,10 +16,17 @@ from mocapd.daemon.config import (
     Config,
     OutputConfig,
     Section,
-    load_config,
     validate_dict,
 )
+from mocapd.daemon.config import load_config as _load_config
 from mocapd.daemon.errors import ConfigError
+
+
+def load_config(path):
+    """As ``mocapd run``, its reload and ``check-config`` load a config: with what it names
+    on disk checked (the subject of this file)."""
+    return _load_config(path, check_files=True)
+
 
 CAMERA = '[[cameras]]\nname = "cam0"\nkind = "fake"\n'
 
@@ -31,7 +38,7 @@ def write(tmp_path: Path, text: str, name: str = "c.toml") -> Path:
 
 
 def problems(path: Path) -> list[tuple[int | None, str, str]]:
-    """(line, key, message) of every problem ``load_config`` reports."""
+    """(line, key, message) of every problem ``load_config`` (run's checks) reports."""
     with pytest.raises(ConfigError) as e:
         load_config(path)
     assert all(f == str(path) for f, *_ in e.value.problems)
@@ -370,4 +377,16 @@ def test_the_report_is_in_file_order(tmp_path):
 
 def test_shipped_default_still_runs_without_recording_checks(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert load_config(None).cameras and Config().recording.enabled is False
+    assert _load_config(None).cameras and Config().recording.enabled is False
+
+
+def test_verbs_that_read_a_section_do_not_check_the_files(tmp_path):
+    """fit, replay and demo (their own cameras), status, refine and warm read a section or
+    two: a camera file, calibration or recording folder they never touch must not stop them;
+    run, its reload and check-config check them."""
+    p = write(tmp_path, '[[cameras]]\nname = "cam0"\nkind = "mcap"\npath = "gone.mcap"\n'
+                        '[rig]\ncalibration = "gone.toml"\n[recording]\nenabled = true\ndir = "/proc/x"\n'
+                        '[fitting]\niters = 3\n')
+    assert _load_config(p).fitting.iters == 3
+    keys = {key for _line, key, _msg in problems(p)}
+    assert keys == {"cameras[0].path", "rig.calibration", "recording.dir"}
