@@ -115,7 +115,9 @@ def main(args) -> int:
         return 0
     # foreground job
     from mocapd.fitting.anerf.job import output_stem, run_job
+    from mocapd.fitting.anerf.trainer import pick_device
 
+    pick_device(cfg.device, "--device" if args.device else "refine.device")  # named where it came from
     src = Path(args.target)
     if not src.exists():
         from mocapd.daemon.errors import RecordingError

@@ -64,7 +64,9 @@ def add_arguments(p) -> None:
     p.add_argument("--out-poses", metavar="POSES.npz", required=True, help="pose file to write")
     p.add_argument("--out-recording", metavar="OUT.mcap", default=None, help="also record frames, keypoints, poses")
     p.add_argument("--names", default=None, help="comma-separated camera names (default: the file stems)")
-    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frame sets")
+    p.add_argument("--max-frames", type=int, default=None,
+                   help="stop after this many frames per camera (--fast: that many frame sets; --realtime: "
+                        "that many read, of which the live pipeline may drop some)")
     p.add_argument("--no-outputs", action="store_true", help="ignore the config's [[outputs]]")
     p.add_argument("--preview", action="store_true", help="serve the live preview page while replaying")
 

@@ -67,6 +67,9 @@ def load_input(path) -> dict:
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:
         # a truncated or corrupt zip (BadZipFile, zlib.error, EOFError; RuntimeError: an
         # encrypted member or an unknown compression method), a pickle, a text file
+        if "allow_pickle" in str(e):  # numpy's advice to load unsafely does not apply here
+            raise MocapError(f"{path}: not an npz (neither a zip of arrays nor an .npy: text, a pickle, "
+                             "or another format?)") from e
         raise MocapError(f"{path}: cannot read npz ({type(e).__name__}: {e})") from e
     if d is None:
         raise MocapError(f"{path}: a single .npy array, not an npz of named arrays "
@@ -201,8 +204,12 @@ def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
     the pull ``2 w_temporal |theta_t - m_t|^2`` towards its neighbours' midpoint ``m_t``
     (the two pulls of the energy in one; at the ends the one neighbour's pull plus a
     proximal pull to the frame's current estimate). A frame with too few keypoints gets its
-    neighbours' midpoint: gaps are bridged, not held. Off (or KAMA only, ``w_temporal = 0``,
-    fewer than two frames seen): the causal streaming pass alone."""
+    neighbours' midpoint: gaps are bridged, not held; before the first and after the last
+    seen frame it gets the nearest seen pose. Without the sweep (KAMA only, ``w_temporal =
+    0``, fewer than two frames seen) the causal pass's poses are kept and its lost frames
+    bridged the same way (:func:`_bridge`). ``tracking`` is the forward pass's (``lost``,
+    ``reacquired`` as the live fit would say). ``smooth`` off: the causal streaming pass
+    alone, its lost frames holding the previous pose (the rest pose before any)."""
     betas = None
     if cfg.fit_shape:
         betas = _run(data, body, cfg, None)["betas"]
@@ -223,10 +230,39 @@ def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
             return _mean_state(a, b)
 
         cfg2 = cfg.model_copy(update={"w_temporal": 2.0 * cfg.w_temporal})
+        tracking = out["tracking"]
         out = _run(data, body, cfg2, betas, target=target, done=est)
+        out["tracking"] = tracking  # a prior every frame: the sweep cannot tell a reacquisition
+    elif smooth and seen.size:
+        _bridge(out, seen, body, betas)
     out.pop("shapes")
     out["betas"] = np.zeros(10) if betas is None else np.asarray(betas, dtype=np.float64)
     return out
+
+
+def _bridge(out: dict, seen: np.ndarray, body, betas) -> None:
+    """In place: each frame not in ``seen`` (too few keypoints) interpolated between the seen
+    frames around it (per joint rotations along the shorter arc, translation and scale
+    linearly), the nearest seen frame before the first and after the last; its keypoints
+    recomputed."""
+    T = out["poses"].shape[0]
+    lost = np.setdiff1d(np.arange(T), seen)
+    if lost.size == 0:
+        return
+    for t in lost:
+        k = int(np.searchsorted(seen, t))
+        p, n = seen[max(k - 1, 0)], seen[min(k, seen.size - 1)]
+        a = 0.0 if n == p else (t - p) / (n - p)  # (p == n: before the first, after the last)
+        qp = rotvec_to_quat(out["poses"][p].reshape(24, 3))
+        qn = rotvec_to_quat(out["poses"][n].reshape(24, 3))
+        qn = np.where((qp * qn).sum(-1, keepdims=True) < 0, -qn, qn)
+        q = (1 - a) * qp + a * qn
+        q /= np.linalg.norm(q, axis=-1, keepdims=True)
+        out["poses"][t] = quat_to_rotvec(q).ravel()
+        out["trans"][t] = (1 - a) * out["trans"][p] + a * out["trans"][n]
+        out["scale"][t] = (1 - a) * out["scale"][p] + a * out["scale"][n]
+    b = None if betas is None else np.asarray(betas, dtype=np.float64)
+    out["kp3d_fit"][lost] = body.keypoints(out["poses"][lost], b, out["trans"][lost], out["scale"][lost])
 
 
 def _state(out: dict, t: int) -> FitState:
@@ -331,8 +367,10 @@ def main(args) -> int:
         f"{err_txt} -> {out_path}"
     )
     if lost:
+        how = ("hold the previous pose" if args.no_smooth
+               else "are bridged from the frames around them")
         print(f"warning: {lost} of {T} frames had fewer than {MIN_KEYPOINTS} keypoints above "
-              f"min_conf {cfg.min_conf:g} and hold the previous pose (tracking = 'lost')", file=sys.stderr)
+              f"min_conf {cfg.min_conf:g} and {how} (tracking = 'lost')", file=sys.stderr)
     ok = out["tracking"] != "lost"
     if ok.any():
         s = float(np.median(out["scale"][ok]))

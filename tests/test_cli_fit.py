@@ -320,6 +320,8 @@ def test_smoothing_bridges_gaps_and_keeps_the_ends(tmp_path, body_file):
     assert main([*args, "--out", str(raw), "--no-smooth"]) == 0
     z, r = np.load(out), np.load(raw)
     assert list(z["tracking"][[0, 1, 8, 9, 10, 15]]) == ["lost"] * 6
+    assert list(z["tracking"]) == list(r["tracking"])  # reacquired at 2 and 11, as the live fit says
+    assert z["tracking"][2] == z["tracking"][11] == "reacquired"
     x = z["trans"][:, 0]  # the person walks along +x
     assert x[7] < x[8] < x[9] < x[10] < x[11]
     np.testing.assert_allclose(z["trans"][[0, 1]], z["trans"][[2, 2]], atol=0.01)
@@ -329,6 +331,43 @@ def test_smoothing_bridges_gaps_and_keeps_the_ends(tmp_path, body_file):
     ok = conf > 0
     for a in (z, r):
         assert np.linalg.norm(a["kp3d_fit"] - kp, axis=-1)[ok].mean() < 0.005
+
+
+@pytest.mark.parametrize("extra", [["--iters", "0"], ["--config", "w_temporal_0"], ["one seen frame"]])
+def test_lost_frames_are_bridged_without_the_sweep_too(tmp_path, body_file, capsys, extra):
+    """KAMA only, no temporal term, or a single seen frame: no two-sided sweep, but frames
+    without keypoints still get the pose around them, not the rest pose at the origin."""
+    body, th, trans, kp, _ = _motion_keypoints(12, 1, 0.0)
+    conf = np.ones((12, 26))
+    conf[[0, 1, 5, 6, 11]] = 0.0
+    if extra == ["one seen frame"]:
+        conf[:] = 0.0
+        conf[7] = 1.0
+        extra = []
+    elif extra[0] == "--config":
+        (tmp_path / "c.toml").write_text("[fitting]\nw_temporal = 0.0\n")
+        extra = ["--config", str(tmp_path / "c.toml")]
+    inp, out = tmp_path / "in.npz", tmp_path / "out.npz"
+    np.savez(inp, kp3d=kp, conf=conf)
+    assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file), "--no-shape", *extra]) == 0
+    assert "are bridged from the frames around them" in capsys.readouterr().err
+    z = np.load(out)
+    seen = np.flatnonzero(conf.sum(1) > 0)
+    x = z["trans"][:, 0]
+    assert np.allclose(x[: seen[0]], x[seen[0]]) and np.allclose(x[seen[-1] + 1:], x[seen[-1]])
+    for t in np.flatnonzero(conf.sum(1) == 0):
+        if seen[0] < t < seen[-1]:  # between its seen neighbours, on the line through them
+            p, n = seen[seen < t][-1], seen[seen > t][0]
+            np.testing.assert_allclose(x[t], x[p] + (t - p) / (n - p) * (x[n] - x[p]), atol=1e-9)
+    again = body.keypoints(z["poses"], z["betas"], z["trans"], z["scale"])
+    np.testing.assert_allclose(z["kp3d_fit"], again, atol=1e-9)  # the bridged frames' keypoints too
+
+
+def test_a_text_file_is_named_as_not_an_npz(tmp_path, capsys):
+    (tmp_path / "notes.npz").write_text("hello\n")
+    assert main(["fit", str(tmp_path / "notes.npz"), "--out", str(tmp_path / "o.npz")]) == 2
+    err = capsys.readouterr().err
+    assert "not an npz" in err and "allow_pickle" not in err
 
 
 def test_help(capsys):

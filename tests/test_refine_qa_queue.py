@@ -232,6 +232,11 @@ def test_a_device_this_machine_lacks_is_refused_before_any_job_is_taken(tmp_path
     with pytest.raises(ConfigError, match="refine.device = 'cuda:1'"):
         run_job(scene_file, tmp_path / "fg", cfg, device="cuda:1", overrides=TINY, show_progress=False)
     assert not (tmp_path / "fg").exists()
+    # from the command line, named as such (cuda:99: no machine here or with a GPU has it)
+    r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "refine", str(scene_file), "--device", "cuda:99",
+                        "--out", str(tmp_path / "cli")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--device = 'cuda:99'" in r.stderr, r.stderr
+    assert not (tmp_path / "cli").exists()
     with pytest.raises(Exception, match="device"):
         RefineConfig(device="gpu")
     assert RefineConfig(device="cuda:1").device == "cuda:1"

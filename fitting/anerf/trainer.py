@@ -134,10 +134,10 @@ def settings_from_config(cfg, preset: str | None = None, **overrides) -> tuple[T
     return TrainSettings(**{k: v for k, v in p.items() if k in names}), int(max_side)
 
 
-def pick_device(name: str = "auto") -> torch.device:
+def pick_device(name: str = "auto", key: str = "refine.device") -> torch.device:
     """The torch device ``name`` ("auto": CUDA when there is one, else the CPU), checked here
     and now: a device this machine or this torch build does not have is a ConfigError naming
-    ``refine.device``, before any scene is built or a queued job is taken."""
+    ``key`` (where the value came from), before any scene is built or a queued job is taken."""
     from mocapd.daemon.errors import ConfigError
 
     if name == "auto":
@@ -145,19 +145,19 @@ def pick_device(name: str = "auto") -> torch.device:
     try:
         dev = torch.device(name)
     except (RuntimeError, ValueError) as e:
-        raise ConfigError(f'refine.device = {name!r}: not a torch device (use "auto", "cpu", "cuda" or '
+        raise ConfigError(f'{key} = {name!r}: not a torch device (use "auto", "cpu", "cuda" or '
                           f'"cuda:N")') from e
     if dev.type == "cuda":
         if not torch.cuda.is_available():
             why = "this torch build has no CUDA" if torch.version.cuda is None else "no CUDA GPU is visible"
-            raise ConfigError(f'refine.device = {name!r}: {why} (torch {torch.__version__}); use "auto" or "cpu"')
+            raise ConfigError(f'{key} = {name!r}: {why} (torch {torch.__version__}); use "auto" or "cpu"')
         n = torch.cuda.device_count()
         if dev.index is not None and dev.index >= n:
-            raise ConfigError(f"refine.device = {name!r}: this machine has {n} CUDA GPU(s) (cuda:0..cuda:{n - 1})")
+            raise ConfigError(f"{key} = {name!r}: this machine has {n} CUDA GPU(s) (cuda:0..cuda:{n - 1})")
     elif dev.type == "mps" and not torch.backends.mps.is_available():
-        raise ConfigError(f'refine.device = {name!r}: MPS is not available here; use "auto" or "cpu"')
+        raise ConfigError(f'{key} = {name!r}: MPS is not available here; use "auto" or "cpu"')
     elif dev.type not in ("cpu", "cuda", "mps"):
-        raise ConfigError(f'refine.device = {name!r}: mocapd runs A-NeRF on "cpu", "cuda" or "mps"')
+        raise ConfigError(f'{key} = {name!r}: mocapd runs A-NeRF on "cpu", "cuda" or "mps"')
     return dev
 
 
