@@ -215,9 +215,9 @@ class OutputConfig(Section):
     static_signals: dict[str, float] = Field({}, description="dbc: fixed values of the message's other signals")
     goal_address: int = Field(116, ge=0, lt=65536, description="dynamixel: Goal Position address (X series 116)")
     torque_address: int = Field(64, ge=0, lt=65536, description="dynamixel: Torque Enable address (X series 64)")
-    profile_velocity_address: int | None = Field(
-        112, ge=0, lt=65536, description="dynamixel: Profile Velocity address (X series 112; 0.229 rpm units), set "
-        "from max_speed at start as a second, on-device speed limit (unset = not written)")
+    profile_velocity_address: int = Field(
+        112, ge=-1, lt=65536, description="dynamixel: Profile Velocity address (X series 112; 0.229 rpm units), set "
+        "from max_speed at start as a second, on-device speed limit (-1 = not written: other series)")
     counts_per_turn: int = Field(4096, gt=0, description="dynamixel: position counts per turn (X series 4096)")
     status_period_s: float = Field(
         0.5, ge=0, le=10, description="dynamixel: read every servo's Hardware Error Status this often; a hardware "
@@ -596,8 +596,8 @@ def _resolve(base: Config, p: str) -> Path:
 def _check_model_path(m: ModelConfig | None, base: Config, probs: _Problems) -> str:
     """``model.path``: a shipped model's name, or a path (relative to the config file's
     folder) to an .onnx with its .toml spec beside it, or to the spec; refused at load when
-    no spec is found, naming the key. Returns the path to use."""
-    from mocapd.fitting.onnx_runtime import resolve_model_path
+    no spec is found, or the spec's .onnx is missing, naming the key. Returns the path to use."""
+    from mocapd.fitting.onnx_runtime import load_spec, resolve_model_path
 
     if m is None:
         return ""
@@ -605,7 +605,9 @@ def _check_model_path(m: ModelConfig | None, base: Config, probs: _Problems) -> 
     is_path = Path(p).suffix in (".onnx", ".toml") or "/" in p or "\\" in p
     q = _resolve(base, p) if is_path else Path(p)
     try:
-        resolve_model_path(q)
+        spec = load_spec(resolve_model_path(q))
+        if not spec.onnx_path.is_file():  # a spec whose network is missing: run would refuse it
+            raise ModelError(f"model file {spec.onnx_path} (named by {spec.path}) does not exist")
     except ModelError as e:
         probs.add(("model", "path"), str(e))
     return str(q) if is_path else p

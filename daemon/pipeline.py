@@ -1318,8 +1318,9 @@ class Pipeline:
         cams = sum(1 for w in self.workers.values() if w.up)
         line = (f"{self.fps('publish'):.1f} poses/s, {st}, {self.tracking.ratio * 100:.0f}% tracked, "
                 f"{cams}/{len(self.workers)} cameras up")
-        if getattr(self.fitter, "path", None) == "numpy":
-            line += ", fitting kernels compiling (numpy path)"
+        ready = getattr(self.fitter, "wait_compiled", None)
+        if getattr(self.fitter, "path", None) == "numpy" and not (ready is not None and ready(0)):
+            line += ", fitting kernels compiling (numpy path)"  # (once compiled, the next fit switches)
         return line
 
 

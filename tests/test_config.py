@@ -126,8 +126,16 @@ def test_body_model_path_resolves_and_must_exist(tmp_path, monkeypatch):
 
 def test_model_path_resolves_and_must_have_a_spec(tmp_path, monkeypatch):
     """model.path: a shipped name stays a name; a path is relative to the config's folder;
-    no spec found is refused at load, naming model.path and its line."""
-    (tmp_path / "mine.toml").write_text('file = "mine.onnx"\n')
+    no spec found, or a spec whose network file is missing, is refused at load, naming
+    model.path and its line."""
+    from mocapd.fitting.onnx_runtime import resolve_model_path
+
+    shipped = resolve_model_path("blazepose_full")
+    spec = shipped.read_text().replace(f'"{shipped.with_suffix(".onnx").name}"', '"mine.onnx"')
+    assert '"mine.onnx"' in spec
+    (tmp_path / "mine.toml").write_text(spec)
+    (tmp_path / "mine.onnx").write_bytes(b"")  # (only its presence is checked at load)
+    (tmp_path / "lost.toml").write_text(spec.replace('"mine.onnx"', '"lost.onnx"'))
     monkeypatch.chdir("/")
     assert load_config(write(tmp_path, '[model]\npath = "blazepose_full"\n')).model.path == "blazepose_full"
     assert load_config(write(tmp_path, '[model]\npath = "mine.onnx"\n')).model.path == str(tmp_path / "mine.onnx")
@@ -136,6 +144,10 @@ def test_model_path_resolves_and_must_have_a_spec(tmp_path, monkeypatch):
             load_config(write(tmp_path, f'[model]\npath = "{bad}"\n'))
         ((_f, line, key, msg),) = e.value.problems
         assert (line, key) == (2, "model.path") and "no spec found" in msg
+    with pytest.raises(ConfigError) as e:
+        load_config(write(tmp_path, '[model]\npath = "lost.toml"\n'))
+    ((_f, line, key, msg),) = e.value.problems
+    assert (line, key) == (2, "model.path") and "lost.onnx" in msg and "does not exist" in msg
 
 
 def test_shipped_default_paths_resolve_against_the_working_directory(tmp_path, monkeypatch):

@@ -467,3 +467,18 @@ def test_real_camera_driver_vanishes_and_returns():
     st = pipe.stats()["cameras"]["cam0"]
     pipe.stop(3)
     assert st["up"] and st["failures"] >= 1 and st["reconnects"] >= 1
+
+
+def test_status_says_compiling_only_while_the_kernels_are_not_ready():
+    """STATUS said "fitting kernels compiling" as long as no frame had been fitted (the switch
+    to the compiled path happens in a fit), though the kernels were long ready."""
+    import types
+
+    pipe = Pipeline(config(), make_components(FakeRig()))
+    ready = threading.Event()
+    pipe.fitter = types.SimpleNamespace(path="numpy", wait_compiled=lambda timeout=None: ready.wait(timeout))
+    assert "fitting kernels compiling (numpy path)" in pipe.status_line()
+    ready.set()
+    assert "compiling" not in pipe.status_line()
+    pipe.fitter = types.SimpleNamespace(path="compiled")
+    assert "compiling" not in pipe.status_line()

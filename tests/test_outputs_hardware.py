@@ -647,3 +647,17 @@ def test_cubemars_limits_beyond_the_mit_ranges_are_config_errors():
         build_sinks([OutputConfig(**base, channels=[ch], mit_kd=6.0)])
     (s,) = build_sinks([OutputConfig(**base, channels=[ch], mit_kp=500.0, mit_kd=5.0)])  # at the ends: fine
     s.driver.close()
+
+
+def test_dynamixel_profile_velocity_can_be_left_out_for_other_series():
+    """profile_velocity_address = -1 (a TOML file cannot say "unset"): no Profile Velocity
+    write at enable, only torque on, then the goals."""
+    s = hw_sink("dynamixel", 2, baudrate=1_000_000, profile_velocity_address=-1)
+    s._tick(0.0)
+    pkts = split_dxl(drain(s))
+    assert [p[2][:2] for p in pkts] == [bytes([64, 0]), bytes([116, 0])]  # torque enable, goal position
+    s.driver.close()
+    with_pv = hw_sink("dynamixel", 2, baudrate=1_000_000)
+    with_pv._tick(0.0)
+    assert split_dxl(drain(with_pv))[0][2][:2] == bytes([112, 0])
+    with_pv.driver.close()

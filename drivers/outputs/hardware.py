@@ -310,7 +310,7 @@ class DynamixelDriver(Driver):
 
     def enable(self):
         """Profile Velocity from max_speed (on-device speed limit), then Torque Enable."""
-        if self.cfg.profile_velocity_address is not None:
+        if self.cfg.profile_velocity_address >= 0:  # -1: a series without it
             per_s = {"deg": 1.0, "rad": 180.0 / math.pi, "turns": 360.0}
             # X series: 0.229 rpm per unit = 1.374 deg/s; 0 would mean "no limit", so at least 1
             vel = {int(i): max(1, int(c.max_speed * per_s[c.unit] / 1.374))
