@@ -52,6 +52,18 @@ def socket_path(rdir: str | Path | None = None) -> Path:
     return Path(rdir) / SOCKET_NAME if rdir is not None else runtime_dir() / SOCKET_NAME
 
 
+# the shipped unit's RuntimeDirectory=mocapd: where the service listens, whoever asks
+SERVICE_SOCKET = Path("/run/mocapd") / SOCKET_NAME
+
+
+def client_socket_paths() -> list[Path]:
+    """Where a client looks for a running daemon, in order: this environment's runtime folder
+    (a daemon started from this shell), then the system service's (an operator's shell has
+    neither RUNTIME_DIRECTORY nor the service's XDG_RUNTIME_DIR)."""
+    own = socket_path()
+    return [own] + ([SERVICE_SOCKET] if SERVICE_SOCKET != own else [])
+
+
 class ControlServer:
     """Serves e-stop / clear / status on a Unix stream socket (own thread).
 
@@ -233,8 +245,15 @@ def install_estop_signal(fanout, signum: int = signal.SIGUSR1) -> Callable[[], N
 
 
 def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0) -> dict:
-    """Send one command to a running daemon; raises DeviceNotAvailable when none listens."""
-    p = Path(path) if path is not None else socket_path()
+    """Send one command to a running daemon; raises DeviceNotAvailable when none listens.
+    Without ``path``: the first of :func:`client_socket_paths` that exists."""
+    if path is None:
+        tried = client_socket_paths()
+        path = next((c for c in tried if c.exists()), None)
+        if path is None:
+            raise DeviceNotAvailable("no running mocapd at " + " or ".join(map(str, tried))
+                                     + " (--socket names another)")
+    p = Path(path)
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(timeout)
     try:

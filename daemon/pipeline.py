@@ -492,6 +492,13 @@ class _CameraWorker:
                 cm = p.calibration.get(self.name)
                 if cm is not None and cm.size_wh != f.size_wh:
                     p._adapt_calibration(self.name, f.size_wh)
+                fm = getattr(f, "camera_model", None)
+                if fm is not None and tuple(fm.size_wh) != tuple(f.size_wh):
+                    # the source still carries the calibration it was opened with: the frame gets
+                    # the one the pipeline uses (adapted), or, where that was refused, none — the
+                    # refused K put the person 4x too far away on a 270x480 copy of a 1080p view
+                    f = dataclasses.replace(f, camera_model=p.calibration.get(self.name)
+                                            or p._uncalibrated(self.name, f.size_wh))
                 backoff = 0.1  # frames flow again
                 now = time.monotonic_ns()
                 self.frames += 1
@@ -1065,12 +1072,15 @@ class Pipeline:
         cm = self.calibration.get(name)
         if cm is None:
             cm = getattr(view.frame, "camera_model", None)
-        if cm is None:
-            from mocapd.calibration.camera import CameraModel
-
-            cfg = self.workers[name].cfg
-            cm = CameraModel.from_fov(name, view.frame.size_wh, cfg.hfov_deg)
+        if cm is None or tuple(cm.size_wh) != tuple(view.frame.size_wh):
+            cm = self._uncalibrated(name, view.frame.size_wh)
         return cm
+
+    def _uncalibrated(self, name: str, size_wh):
+        """A camera without (a fitting) calibration: intrinsics from its ``hfov_deg``."""
+        from mocapd.calibration.camera import CameraModel
+
+        return CameraModel.from_fov(name, tuple(size_wh), self.workers[name].cfg.hfov_deg)
 
     def _lift_best(self, good: dict, present: dict, ts: int, seq: int) -> Keypoints3D:
         # best single view: most confident keypoints, then the highest total confidence

@@ -183,7 +183,10 @@ def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float
     kp3d = np.full((T, N_KP, 3), np.nan)
     kp3d_conf = np.zeros((T, N_KP))
     ts = np.zeros(T, dtype=np.int64)
-    tracking = np.array([r.tracking or "none" for r in results], dtype="<U10")
+    # a row without a pose says so: "none" before anyone was tracked, else "lost" (the filter
+    # still says "tracking" through a short gap, but the row holds NaN, no pose)
+    tracking = np.array([(r.tracking or "none") if r.pose is not None or (r.tracking or "none") == "none"
+                         else "lost" for r in results], dtype="<U10")
     betas = np.zeros(10)
     frame = ""
     for t, r in enumerate(results):

@@ -16,8 +16,11 @@ from daemon_fakes import (  # noqa: E402
     FakeFitter,
     FakeRig,
     FakeSink,
+    H,
+    W,
     calibration_for,
     config,
+    fake_lift,
     fake_triangulate,
     make_components,
     wait_until,
@@ -482,3 +485,33 @@ def test_status_says_compiling_only_while_the_kernels_are_not_ready():
     assert "compiling" not in pipe.status_line()
     pipe.fitter = types.SimpleNamespace(path="compiled")
     assert "compiling" not in pipe.status_line()
+
+
+def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
+    """A calibration that does not fit a camera's frames (another aspect: a 270x480 copy of a
+    1088x1920 view) is dropped ("using it uncalibrated"), but the source still carried it on
+    each frame and the lifting took that K: the person came out 4x too far away. Now the
+    lifting and the frames get the field-of-view model of the real frame size."""
+    import dataclasses
+
+    from mocapd.calibration.camera import CameraModel
+
+    wrong = CameraModel.from_fov("cam0", (W * 2, H * 3), 30.0)  # aspect 0.5 x 1.5: cannot be scaled
+    seen = []
+
+    def lift(kp, camera, **kw):
+        seen.append(camera)
+        return fake_lift(kp, camera, **kw)
+
+    rig = FakeRig(fps=100)
+    fitter = FakeFitter()
+    comp = dataclasses.replace(make_components(rig, [FakeSink()], fitter, {"cam0": wrong}), lift=lift)
+    pipe = Pipeline(config(1, calibrated=True), comp)
+    with caplog.at_level("ERROR"):
+        pipe.start()
+        assert wait_until(lambda: len(fitter.fits) > 5)
+    assert pipe.stop(3)
+    assert "does not fit its frames" in caplog.text
+    used = seen[-1]  # (the first calls are the pipeline's warm-up)
+    assert used.size_wh == (W, H) and not np.allclose(used.K, wrong.K)
+    np.testing.assert_allclose(used.K, CameraModel.from_fov("cam0", (W, H), config(1).cameras[0].hfov_deg).K)

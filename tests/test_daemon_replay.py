@@ -436,3 +436,24 @@ def test_pose_file_that_cannot_be_written_is_a_clear_error(tmp_path):
     (tmp_path / "file").write_text("")
     with pytest.raises(MocapError, match="cannot write"):
         save_npz_deterministic(tmp_path / "file" / "p.npz", {"a": np.zeros(2)})
+
+
+def test_a_row_without_a_pose_is_never_labelled_tracking():
+    """The filter says "tracking" through a short gap, but the row has no pose (NaN): a user
+    selecting tracking == "tracking" got NaN rows. Such a row says "lost" ("none" before
+    anyone was tracked)."""
+    from mocapd.daemon.pipeline import FrameResult
+    from mocapd.daemon.replay import results_to_arrays
+
+    pose = _pose_for_rows()
+    rows = [FrameResult(t, t, {}, None, p, tr, {}, None)
+            for t, (p, tr) in enumerate([(None, None), (pose, "tracking"), (None, "tracking"), (pose, "reacquired")])]
+    d = results_to_arrays(rows, ["cam0"])
+    assert list(d["tracking"]) == ["none", "tracking", "lost", "reacquired"]
+    assert np.isnan(d["poses"][[0, 2]]).all() and np.isfinite(d["poses"][[1, 3]]).all()
+
+
+def _pose_for_rows():
+    from mocapd.fitting.types import BodyPose
+
+    return BodyPose(0, np.zeros((24, 3)), np.zeros(10), np.zeros(3), 1.0, np.zeros((24, 3)), np.zeros((26, 3)))

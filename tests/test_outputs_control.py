@@ -129,3 +129,25 @@ def test_control_survives_failing_callbacks_and_reports_bind_errors(tmp_path):
             start_control(fan, ro / "x" / "c.sock")
     with pytest.raises(DeviceNotAvailable):
         start_control(fan, tmp_path / ("x" * 120) / "c.sock")  # longer than sun_path
+
+
+def test_an_operator_shell_finds_the_system_service(tmp_path, monkeypatch):
+    """The shipped unit listens in its RuntimeDirectory (/run/mocapd); a shell that has no
+    RUNTIME_DIRECTORY (and another XDG_RUNTIME_DIR) looked only in its own folder, so
+    `mocapd estop` said "no running mocapd" to a running service."""
+    import mocapd.daemon.control as control
+
+    service = tmp_path / "run-mocapd" / "control.sock"
+    monkeypatch.setattr(control, "SERVICE_SOCKET", service)
+    for var in ("MOCAPD_RUNTIME_DIR", "RUNTIME_DIRECTORY"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "operator"))
+    assert control.client_socket_paths() == [tmp_path / "operator" / "mocapd" / "control.sock", service]
+    with pytest.raises(DeviceNotAvailable, match="run-mocapd"):  # names every place it looked
+        send_command("status")
+    fan = fanout()
+    srv = start_control(fan, service)
+    try:
+        assert send_command("estop")["estop"] is True and fan.latch.tripped
+    finally:
+        srv.stop()
