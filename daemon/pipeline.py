@@ -563,10 +563,11 @@ class _CameraWorker:
             src_stats = getattr(src_stats, "as_dict", lambda: None)()
         if isinstance(src_stats, dict):  # the driver reconnects on its own: add its counts
             self._driver = (int(src_stats.get("failures", 0)), int(src_stats.get("reconnects", 0)))
+            self._skipped = int(src_stats.get("skipped", 0))
         df, dr = getattr(self, "_driver", (0, 0))
         return {"frames": self.frames, "failures": failures + df, "reconnects": reconnects + dr,
                 "up": self.up, "ended": self.ended, "drops": self.pipe._sync_box.drops.get(self.name, 0),
-                "error": self.error}
+                "skipped": getattr(self, "_skipped", 0), "error": self.error}
 
     @property
     def alive(self) -> bool:
@@ -619,6 +620,9 @@ class Pipeline:
         self._last_pose: BodyPose | None = None
         self.tracking = TrackingState(cfg.filter.lost_after_s)
         self._swaps: dict[str, int] = {}  # "camera:group" -> frame sets whose labels were exchanged
+        # frame sets fused, by how many views they held: a rig whose sets come in short (a camera
+        # that cannot keep up) shows it here, not only in the pose quality
+        self._set_views: dict[int, int] = {}
         fc = cfg.filter
         self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
@@ -977,6 +981,7 @@ class Pipeline:
         present = {k: v for k, v in views.items() if v is not None}
         if not present:
             return
+        self._set_views[len(present)] = self._set_views.get(len(present), 0) + 1
         t0 = time.perf_counter()
         trace = min((v.trace for v in present.values()), key=lambda t: t.start_ns)
         trace = Trace(trace.capture_ns, trace.read_ns, trace.live_clock,
@@ -1317,6 +1322,8 @@ class Pipeline:
             "swaps": dict(self._swaps),
             # 3D keypoints held out of their frame by the jump gate (filter.max_jump_m)
             "jumps": self._jumps,
+            # frame sets fused, by number of views in them (of len(cameras))
+            "set_views": dict(sorted(self._set_views.items())),
         }
 
     def fps(self, stage: str = "publish") -> float:
