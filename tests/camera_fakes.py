@@ -399,3 +399,18 @@ def wait_until(pred, timeout=5.0, step=0.01):
         time.sleep(step)
     return pred()
 
+
+# --------------------------------------------------------------------------- files
+def noisy_video(path, n: int, fps: float = 30.0, seed: int = 3):
+    """An MJPG AVI of ``n`` noisy 64x48 frames (each a few kB: a cut lands inside the frames);
+    skips the test when this OpenCV build cannot write video."""
+    import pytest
+
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write video")
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        vw.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
+    vw.release()
+    return path

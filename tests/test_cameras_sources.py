@@ -14,7 +14,7 @@ from mocapd.daemon.errors import DeviceIOError
 from mocapd.drivers.cameras import open_camera
 from mocapd.drivers.cameras.raster import rasterize, winding_sign
 from mocapd.drivers.cameras.synthetic import motion
-from tests.camera_fakes import FakeOakWorld, make_fake_depthai
+from tests.camera_fakes import FakeOakWorld, make_fake_depthai, noisy_video
 
 
 # ---------------------------------------------------------------------- OAK
@@ -332,20 +332,6 @@ def test_a_realtime_video_that_is_read_late_skips_frames_and_stays_at_the_presen
     assert max(lag_ms[5:]) < 40.0, lag_ms  # bounded (it grew by 25 ms a frame without skipping)
 
 
-def _noisy_video(path, n: int, fps: float = 30.0):
-    """An MJPG AVI of ``n`` noisy frames (each a few kB: a cut lands inside the frames)."""
-    import cv2
-
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
-    if not vw.isOpened():
-        pytest.skip("this OpenCV build cannot write video")
-    rng = np.random.default_rng(3)
-    for _ in range(n):
-        vw.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
-    vw.release()
-    return path
-
-
 @pytest.mark.parametrize("what", ["cut_before_index", "text", "no_frame"])
 def test_undecodable_video_fails_open_at_once(tmp_path, what):
     """A file does not come back like an unplugged camera: no retry for open_timeout_s, and
@@ -366,7 +352,7 @@ def test_undecodable_video_fails_open_at_once(tmp_path, what):
     elif what == "text":
         path.write_text("not a video\n" * 50)
     else:  # the AVI's header and nothing after it
-        path = _noisy_video(tmp_path / "bad.avi", 20)
+        path = noisy_video(tmp_path / "bad.avi", 20)
         data = path.read_bytes()
         path.write_bytes(data[: data.index(b"movi") + 4])
     cam = open_camera(CameraConfig(name="v", kind="video", path=str(path), realtime=False, open_timeout_s=3.0))
@@ -379,7 +365,7 @@ def test_undecodable_video_fails_open_at_once(tmp_path, what):
 
 
 def test_video_cut_short_plays_what_decodes_and_says_where_it_stopped(tmp_path, caplog):
-    whole = _noisy_video(tmp_path / "whole.avi", 40)
+    whole = noisy_video(tmp_path / "whole.avi", 40)
     cut = tmp_path / "cut.avi"
     data = whole.read_bytes()
     cut.write_bytes(data[: len(data) // 2])

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
+from camera_fakes import noisy_video  # noqa: E402
 from daemon_fakes import FakeRig, FakeSink, calibration_for, make_components  # noqa: E402
 
 from mocapd.daemon.errors import ConfigError  # noqa: E402
@@ -260,19 +261,6 @@ def test_recording_masks_are_computed_and_recorded_only_when_asked(tmp_path, mas
 
 
 # ------------------------------------------------------------------ bad inputs, --max-frames, outputs
-def _noisy_avi(path, n, fps=30.0):
-    import cv2
-
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
-    if not vw.isOpened():
-        pytest.skip("this OpenCV build cannot write video")
-    rng = np.random.default_rng(5)
-    for _ in range(n):
-        vw.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
-    vw.release()
-    return path
-
-
 def _in_thread(fn, timeout_s):
     """fn() on a daemon thread: (result, exception), or a failure when it runs past timeout_s
     (the bug this guards against was a replay that never ended)."""
@@ -344,7 +332,7 @@ def test_a_file_source_that_cannot_open_ends_the_pipeline_instead_of_retrying(tm
 def test_replay_of_a_cut_video_replays_what_decodes_and_says_where_it_stopped(tmp_path):
     from mocapd.daemon.replay import summary_rows
 
-    whole = _noisy_avi(tmp_path / "whole.avi", 40)
+    whole = noisy_video(tmp_path / "whole.avi", 40, seed=5)
     cut = tmp_path / "cut.avi"
     data = whole.read_bytes()
     cut.write_bytes(data[: len(data) // 2])
