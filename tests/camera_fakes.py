@@ -414,3 +414,18 @@ def noisy_video(path, n: int, fps: float = 30.0, seed: int = 3):
         vw.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
     vw.release()
     return path
+
+
+def cut_mp4(path):
+    """An mp4 of 30 frames cut in half: its index (moov, at the end) is lost, nothing decodes;
+    skips the test when this OpenCV build cannot write mp4."""
+    import pytest
+
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
+    if not vw.isOpened():
+        pytest.skip("this OpenCV build cannot write mp4")
+    for i in range(30):
+        vw.write(np.full((48, 64, 3), 8 * i, np.uint8))
+    vw.release()
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    return path

@@ -14,7 +14,7 @@ from mocapd.daemon.errors import DeviceIOError
 from mocapd.drivers.cameras import open_camera
 from mocapd.drivers.cameras.raster import rasterize, winding_sign
 from mocapd.drivers.cameras.synthetic import motion
-from tests.camera_fakes import FakeOakWorld, make_fake_depthai, noisy_video
+from tests.camera_fakes import FakeOakWorld, cut_mp4, make_fake_depthai, noisy_video
 
 
 # ---------------------------------------------------------------------- OAK
@@ -336,19 +336,12 @@ def test_a_realtime_video_that_is_read_late_skips_frames_and_stays_at_the_presen
 def test_undecodable_video_fails_open_at_once(tmp_path, what):
     """A file does not come back like an unplugged camera: no retry for open_timeout_s, and
     a file that opens but holds no decodable frame fails at open, not on every read."""
-    import cv2
 
     from mocapd.daemon.errors import DeviceNotAvailable
 
     path = tmp_path / "bad.mp4"
     if what == "cut_before_index":  # mp4 keeps its index (moov) at the end: a cut loses it
-        vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
-        if not vw.isOpened():
-            pytest.skip("this OpenCV build cannot write mp4")
-        for i in range(30):
-            vw.write(np.full((48, 64, 3), 8 * i, np.uint8))
-        vw.release()
-        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+        cut_mp4(path)
     elif what == "text":
         path.write_text("not a video\n" * 50)
     else:  # the AVI's header and nothing after it

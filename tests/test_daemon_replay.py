@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from camera_fakes import noisy_video  # noqa: E402
+from camera_fakes import cut_mp4, noisy_video  # noqa: E402
 from daemon_fakes import FakeRig, FakeSink, calibration_for, make_components  # noqa: E402
 
 from mocapd.daemon.errors import ConfigError  # noqa: E402
@@ -291,19 +291,12 @@ def _real_video_components(rig):
 
 @pytest.mark.parametrize("what", ["truncated_mp4", "text"])
 def test_replay_of_an_undecodable_video_fails_with_a_clear_error(tmp_path, what):
-    import cv2
 
     from mocapd.daemon.errors import MocapError
 
     path = tmp_path / "bad.mp4"
     if what == "truncated_mp4":
-        vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
-        if not vw.isOpened():
-            pytest.skip("this OpenCV build cannot write mp4")
-        for i in range(30):
-            vw.write(np.full((48, 64, 3), 8 * i, np.uint8))
-        vw.release()
-        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+        cut_mp4(path)
     else:
         path.write_text("hello\n")
     cfg = replay_config([path], outputs=False)
