@@ -132,7 +132,7 @@ def record(cfg, out: Path, *, cameras: list[str] | None = None, duration_s: floa
 def main(args) -> int:
     from mocapd.daemon.config import load_config
 
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, check_files=True)  # it opens the cameras and writes recording.dir
     if args.out:
         out = Path(args.out)
     else:

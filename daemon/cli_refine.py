@@ -108,6 +108,10 @@ def main(args) -> int:
         print(job.id)
         return 0
     if args.target == "worker":
+        if cfg.backend == "local":  # checked by RefineWorker.run too; here named where it came from
+            from mocapd.fitting.anerf.trainer import pick_device
+
+            pick_device(cfg.device, "--device" if args.device else "refine.device")
         w = RefineWorker(cfg)
         with _stop_on_signals(w.stop):
             n = w.run(once=args.once)

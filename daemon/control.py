@@ -59,9 +59,19 @@ SERVICE_SOCKET = Path("/run/mocapd") / SOCKET_NAME
 def client_socket_paths() -> list[Path]:
     """Where a client looks for a running daemon, in order: this environment's runtime folder
     (a daemon started from this shell), then the system service's (an operator's shell has
-    neither RUNTIME_DIRECTORY nor the service's XDG_RUNTIME_DIR)."""
+    neither RUNTIME_DIRECTORY nor the service's XDG_RUNTIME_DIR). A folder named on purpose
+    ($MOCAPD_RUNTIME_DIR, $RUNTIME_DIRECTORY) is the only place: an e-stop --clear meant for
+    one's own daemon must never reach the service."""
     own = socket_path()
-    return [own] + ([SERVICE_SOCKET] if SERVICE_SOCKET != own else [])
+    named = any(os.environ.get(v) for v in ("MOCAPD_RUNTIME_DIR", "RUNTIME_DIRECTORY"))
+    return [own] + ([SERVICE_SOCKET] if SERVICE_SOCKET != own and not named else [])
+
+
+def _exists(p: Path) -> bool:
+    try:
+        return p.exists()
+    except OSError:  # a folder this user may not look into: nothing of its own there
+        return False
 
 
 class ControlServer:
@@ -249,7 +259,7 @@ def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0)
     Without ``path``: the first of :func:`client_socket_paths` that exists."""
     if path is None:
         tried = client_socket_paths()
-        path = next((c for c in tried if c.exists()), None)
+        path = next((c for c in tried if _exists(c)), None)
         if path is None:
             raise DeviceNotAvailable("no running mocapd at " + " or ".join(map(str, tried))
                                      + " (--socket names another)")

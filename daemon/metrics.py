@@ -146,15 +146,12 @@ class _StatsCollector:
         fails = CounterMetricFamily("mocapd_camera_failures", "camera read/open failures", labels=["camera"])
         frames = CounterMetricFamily("mocapd_camera_frames", "frames delivered by each camera", labels=["camera"])
         up = GaugeMetricFamily("mocapd_camera_up", "1 while the camera delivers frames", labels=["camera"])
-        skip = CounterMetricFamily("mocapd_camera_skipped", "frames a realtime file camera skipped because their "
-                                   "time had passed (it could not keep up)", labels=["camera"])
         for cam, c in s.get("cameras", {}).items():
-            skip.add_metric([cam], c.get("skipped", 0))
             rec.add_metric([cam], c.get("reconnects", 0))
             fails.add_metric([cam], c.get("failures", 0))
             frames.add_metric([cam], c.get("frames", 0))
             up.add_metric([cam], 1.0 if c.get("up") else 0.0)
-        yield from (rec, fails, frames, up, skip)
+        yield from (rec, fails, frames, up)
         sv = CounterMetricFamily("mocapd_sets_fused", "frame sets fused, by how many camera views they held",
                                  labels=["views"])
         for n, v in s.get("set_views", {}).items():

@@ -563,11 +563,10 @@ class _CameraWorker:
             src_stats = getattr(src_stats, "as_dict", lambda: None)()
         if isinstance(src_stats, dict):  # the driver reconnects on its own: add its counts
             self._driver = (int(src_stats.get("failures", 0)), int(src_stats.get("reconnects", 0)))
-            self._skipped = int(src_stats.get("skipped", 0))
         df, dr = getattr(self, "_driver", (0, 0))
         return {"frames": self.frames, "failures": failures + df, "reconnects": reconnects + dr,
                 "up": self.up, "ended": self.ended, "drops": self.pipe._sync_box.drops.get(self.name, 0),
-                "skipped": getattr(self, "_skipped", 0), "error": self.error}
+                "error": self.error}
 
     @property
     def alive(self) -> bool:

@@ -27,10 +27,10 @@ from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai
 W, H, FPS = 160, 120, 40.0
 
 
-def _video(path, n: int = 12):
+def _video(path):
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (W, H))
     assert vw.isOpened()
-    for i in range(n):
+    for i in range(12):
         img = np.full((H, W, 3), 20 * (i % 10), np.uint8)
         cv2.putText(img, str(i), (10, 60), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (255, 255, 255), 2)
         vw.write(img)
@@ -231,19 +231,13 @@ def test_mcap_replay_keeps_recorded_spacing_and_calibration(tmp_path):
 
 
 def test_sources_open_together_share_a_timeline_without_sync(tmp_path):
-    v = _video(tmp_path / "v.avi", 40)
+    v = _video(tmp_path / "v.avi")
     a = open_camera(CameraConfig(name="a", kind="video", path=str(v), realtime=True)).open()
     fa = [a.read(1.0) for _ in range(3)]
     time.sleep(0.2)                                   # b starts 0.2 s (8 frames) later
     b = open_camera(CameraConfig(name="b", kind="video", path=str(v), realtime=True)).open()
     fb = [b.read(1.0) for _ in range(3)]
-    # on a's timeline (same instant, same time), at the present like a live camera: b's first
-    # frames are past when it opens, so it skips to the one due now
-    period = fa[1].timestamp_ns - fa[0].timestamp_ns
-    for x, y in zip(fa, fb, strict=True):
-        k = (y.timestamp_ns - x.timestamp_ns) / period
-        assert y.meta["index"] - x.meta["index"] == round(k) and abs(k - round(k)) < 1e-6
-    assert fb[0].meta["index"] >= 7 and b.stats.skipped >= 6
+    assert [f.timestamp_ns for f in fa] == [f.timestamp_ns for f in fb]   # same instant, same time
     a.close()
     b.close()
     c = open_camera(CameraConfig(name="c", kind="video", path=str(v), realtime=True)).open()

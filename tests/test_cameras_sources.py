@@ -312,26 +312,6 @@ def test_slow_video_at_recorded_timing_is_not_a_failing_camera(tmp_path):
     assert stats.failures == 0 and stats.reconnects == 0
 
 
-def test_a_realtime_video_that_is_read_late_skips_frames_and_stays_at_the_present(tmp_path):
-    """A reader slower than the file's frame rate (four 1080p decodes on two cores): frames
-    whose time passed are skipped, as a live camera drops what nobody read, so what is
-    delivered stays within a few frame periods of now instead of falling further behind."""
-    path = _write_video(tmp_path / "fast.avi", 120, 100.0, 2)  # 100 fps: 10 ms a frame
-    cfg = CameraConfig(name="v", kind="video", path=str(path), realtime=True, read_timeout_s=0.5)
-    lag_ms, idx = [], []
-    with open_camera(cfg) as cam:
-        while not cam.at_end and len(idx) < 30:
-            f = cam.read(0.5)
-            if f is None:
-                continue
-            lag_ms.append((time.monotonic_ns() - f.timestamp_ns) / 1e6)
-            idx.append(f.meta["index"])
-            time.sleep(0.035)  # the consumer takes 3.5 frame periods a frame
-        skipped = cam.stats.skipped
-    assert skipped > 20 and idx == sorted(idx) and len(set(idx)) == len(idx)
-    assert max(lag_ms[5:]) < 40.0, lag_ms  # bounded (it grew by 25 ms a frame without skipping)
-
-
 @pytest.mark.parametrize("what", ["cut_before_index", "text", "no_frame"])
 def test_undecodable_video_fails_open_at_once(tmp_path, what):
     """A file does not come back like an unplugged camera: no retry for open_timeout_s, and

@@ -89,6 +89,15 @@ def test_unknown_camera_is_a_clear_error(tmp_path, capsys):
     assert "no cameras to record" in capsys.readouterr().err
 
 
+def test_a_missing_camera_file_is_named_by_its_config_line(tmp_path, capsys):
+    """record opens the config's cameras: what it names on disk is checked at load, as for
+    run (file:line: key), not found later as a camera that cannot be opened."""
+    cfg = write_config(tmp_path, '\n[[cameras]]\nname = "take"\nkind = "video"\npath = "gone.mp4"\n')
+    assert cli_main(["record", "-c", str(cfg), "-o", str(tmp_path / "z.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert "cameras[2].path" in err and "gone.mp4" in err and not (tmp_path / "z.mcap").exists()
+
+
 def test_relative_camera_paths_resolve_against_the_config(tmp_path, monkeypatch):
     from mocapd.daemon.config import load_config
 

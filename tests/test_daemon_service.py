@@ -299,9 +299,8 @@ def test_metrics_endpoint_and_status_table(tmp_path):
     assert any(lbl["stage"] == "perception" and v > 0 for lbl, v in m["mocapd_stage_fps"])
     assert m["mocapd_e2e_latency_seconds_count"][0][1] > 20
     assert m["mocapd_tracking_ratio"][0][1] > 0.5
-    # one camera: every fused set holds one view; a live fake camera skips nothing
+    # one camera: every fused set holds one view
     assert [(lbl["views"], v > 20) for lbl, v in m["mocapd_sets_fused_total"]] == [("1", True)]
-    assert [(lbl["camera"], v) for lbl, v in m["mocapd_camera_skipped_total"]] == [("cam0", 0.0)]
     table = format_status(m)
     assert "perception" in table and "e2e" in table and "tracking: tracking" in table
     assert "camera cam0: up" in table

@@ -149,5 +149,12 @@ def test_an_operator_shell_finds_the_system_service(tmp_path, monkeypatch):
     srv = start_control(fan, service)
     try:
         assert send_command("estop")["estop"] is True and fan.latch.tripped
+        # a runtime folder named on purpose is the only place looked at: a --clear meant for
+        # one's own daemon must never reach the service
+        monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(tmp_path / "mine"))
+        assert control.client_socket_paths() == [tmp_path / "mine" / "control.sock"]
+        with pytest.raises(DeviceNotAvailable, match="mine"):
+            send_command("clear")
+        assert fan.latch.tripped
     finally:
         srv.stop()

@@ -214,7 +214,7 @@ def test_status_reads_wait_for_the_replies_at_the_factory_baud_rate():
                        ramp_s=0.1, status_period_s=0.2)  # status_timeout_ms: the default 10 ms
     s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
     try:
-        assert s.driver.status_wait_s(6) == pytest.approx(1.5 * 6 * (120 / 57600 + 500e-6) + 5e-3)
+        assert s.driver.status_wait_s(6) == pytest.approx(1.5 * (200 / 57600 + 6 * (120 / 57600 + 500e-6)) + 5e-3)
         t = 0.0
         for _ in range(4):  # four reads, each answered in full before the sink goes on
             reads = bus.sync_reads

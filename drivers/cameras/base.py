@@ -71,9 +71,6 @@ class CameraStats:
     frames: int = 0
     timeouts: int = 0
     stale: int = 0
-    #: frames a realtime file source skipped because their time had passed (as a live camera
-    #: drops what nobody read in time)
-    skipped: int = 0
     failures: int = 0
     reconnects: int = 0
     open_attempts: int = 0

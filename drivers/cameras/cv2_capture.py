@@ -173,23 +173,6 @@ class VideoReader:
         self._last_pts = pts
         return i, pts, img
 
-    def skip(self) -> int | None:
-        """Step over the next frame without converting it to an image (grab only); its pts,
-        or None at the end."""
-        if self.capture is None:
-            raise DeviceIOError(f"video {self.path}: closed")
-        if not self.capture.grab():
-            return None
-        i = self.index
-        self.index += 1
-        pts = int(round(i * 1e9 / self.fps))
-        t = self.capture.get(cv2.CAP_PROP_POS_MSEC)
-        if t and self._last_pts < int(round(t * 1e6)) < pts + 10_000_000_000:
-            pts = int(round(t * 1e6))
-        pts = max(pts, self._last_pts + 1)
-        self._last_pts = pts
-        return pts
-
     def __iter__(self) -> Iterator[tuple[int, int, np.ndarray]]:
         try:
             while (r := self.read()) is not None:

@@ -103,54 +103,21 @@ class _TimelineSource(CameraSource):
     def _waiting_on_schedule(self) -> bool:
         return self._pending is not None and bool(self.cfg.realtime)
 
-    def _skip_image(self) -> int:
-        """Step over the next frame, returning its pts (EndOfStream at the end); subclasses
-        that can do it without decoding the image override it."""
-        return self._next_image()[1]
-
-    def _advance(self, decode: bool = True) -> tuple[np.ndarray | None, int, dict]:
-        """The next frame on the timeline (looping when ``loop``): (img, pts, meta); without
-        ``decode`` only stepped over (img None, meta empty)."""
-        def step():
-            return self._next_image() if decode else (None, self._skip_image(), {})
-
-        try:
-            img, pts, meta = step()
-        except EndOfStream:
-            if not self.cfg.loop:
-                raise
-            self._loop_offset_ns = self._last_pts_ns + self._frame_period_ns()
-            self.loops += 1
-            self._rewind()
-            img, pts, meta = step()
-        pts += self._loop_offset_ns
-        self._last_pts_ns = pts
-        if self._t0 is None:
-            self._t0 = _SharedEpoch.join(self, pts)
-        return img, pts, meta
-
-    def _late(self, pts: int) -> bool:
-        """Whether the frame at ``pts`` is more than a frame period in the past (realtime only)."""
-        return bool(self.cfg.realtime) and time.monotonic_ns() - (self._t0 + pts) > self._frame_period_ns()
-
-    def _skip_past(self) -> None:
-        """Step over (without decoding, where the source can) every next frame that is late."""
-        while self._late(self._last_pts_ns + self._frame_period_ns()):
-            self._advance(decode=False)
-            self.stats.skipped += 1
-
     def _read_internal(self, timeout: float) -> RawFrame | None:
         if self._pending is None:
-            # a frame whose time passed more than a period ago is skipped, as a live camera drops
-            # what nobody read in time: a source that cannot keep up (decoding four 1080p streams
-            # on two cores), or one that joins a timeline already running, stays at the present
-            # instead of falling behind
-            if self._t0 is not None:
-                self._skip_past()
-            img, pts, meta = self._advance()
-            if self._late(pts):  # (the first frame of a source joining a running timeline)
-                self._skip_past()
-                img, pts, meta = self._advance()
+            try:
+                img, pts, meta = self._next_image()
+            except EndOfStream:
+                if not self.cfg.loop:
+                    raise
+                self._loop_offset_ns = self._last_pts_ns + self._frame_period_ns()
+                self.loops += 1
+                self._rewind()
+                img, pts, meta = self._next_image()
+            pts += self._loop_offset_ns
+            self._last_pts_ns = pts
+            if self._t0 is None:
+                self._t0 = _SharedEpoch.join(self, pts)
             meta = {**meta, "pts_ns": pts}
             self._pending = RawFrame(img, self._t0 + pts, None, None, meta)
         raw = self._pending
@@ -214,18 +181,6 @@ class VideoFileCamera(_TimelineSource):
             raise EndOfStream()
         i, pts, img = r
         return img, pts, {"index": i}
-
-    def _skip_image(self) -> int:
-        if self._reader is None:
-            raise DeviceIOError(f"camera {self.name}: not open")
-        if self._first is not None:  # decoded at open already
-            r, self._first = self._first, None
-            return r[1]
-        pts = self._reader.skip()
-        if pts is None:
-            self._check_complete()
-            raise EndOfStream()
-        return pts
 
     def _check_complete(self) -> None:
         """At the end: fewer frames decoded than the container announces means the file is

@@ -327,13 +327,15 @@ class DynamixelDriver(Driver):
         self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
 
     def status_wait_s(self, n: int) -> float:
-        """How long a Sync Read of one byte from ``n`` servos may take to answer: each reply
-        (a 12-byte status packet, 10 bits a byte on the wire) after the factory Return Delay
-        Time of 500 us, with half of that again and 5 ms for the USB adapter's latency; at
+        """How long a Sync Read of one byte from ``n`` servos may take to answer: the
+        instruction (14 + n bytes) on the wire, then each reply (a 12-byte status packet, 10
+        bits a byte) after the factory Return Delay Time of 500 us, with half of that again
+        and 5 ms for the USB adapter's latency; at
         least ``status_timeout_ms``. Sending before the replies are in would talk into them on
         the half-duplex bus (6 servos at 57600 baud: 15.5 ms on the wire, 28 ms waited at
         most). The wait ends with the last reply, so only a silent servo costs all of it."""
-        wire = n * (12 * 10 / self.baudrate + RETURN_DELAY_S)
+        ask = (14 + n) * 10 / self.baudrate  # the Sync Read itself is on the wire first
+        wire = ask + n * (12 * 10 / self.baudrate + RETURN_DELAY_S)
         return max(self.cfg.status_timeout_ms / 1000.0, 1.5 * wire + 5e-3)
 
     def poll_status(self, now):
