@@ -96,7 +96,7 @@ def demo_config(videos: list[Path], out: Path, config: str | None = None):
     d["preview"] = {**d["preview"], "port": 0}
     # the demo's recording is the one `mocapd refine` / bench/anerf.py refine: keep the masks
     d["recording"] = {**d["recording"], "masks": True}
-    base = validate_dict(d, str(out / "demo.toml"))
+    base = validate_dict(d, str(out / "demo.toml"), check_files=False)
     return replay_config(videos, base)
 
 

@@ -495,8 +495,9 @@ class _CameraWorker:
                 fm = getattr(f, "camera_model", None)
                 if fm is not None and tuple(fm.size_wh) != tuple(f.size_wh):
                     # the source still carries the calibration it was opened with: the frame gets
-                    # the one the pipeline uses (adapted), or, where that was refused, none — the
-                    # refused K put the person 4x too far away on a 270x480 copy of a 1080p view
+                    # the one the pipeline uses (adapted), or, where that was refused, the field of
+                    # view's — the refused K put the person 4x too far away on a 270x480 copy of a
+                    # 1080p view
                     f = dataclasses.replace(f, camera_model=p.calibration.get(self.name)
                                             or p._uncalibrated(self.name, f.size_wh))
                 backoff = 0.1  # frames flow again
@@ -622,6 +623,7 @@ class Pipeline:
         # frame sets fused, by how many views they held: a rig whose sets come in short (a camera
         # that cannot keep up) shows it here, not only in the pose quality
         self._set_views: dict[int, int] = {}
+        self._fov_models: dict = {}  # (camera, size) -> the field-of-view model of an uncalibrated camera
         fc = cfg.filter
         self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
@@ -1074,17 +1076,22 @@ class Pipeline:
 
     def _camera_model(self, name: str, view: _View):
         cm = self.calibration.get(name)
-        if cm is None:
+        if cm is None:  # (a frame carries a model of its own size: the camera worker sees to it)
             cm = getattr(view.frame, "camera_model", None)
-        if cm is None or tuple(cm.size_wh) != tuple(view.frame.size_wh):
+        if cm is None:
             cm = self._uncalibrated(name, view.frame.size_wh)
         return cm
 
     def _uncalibrated(self, name: str, size_wh):
-        """A camera without (a fitting) calibration: intrinsics from its ``hfov_deg``."""
-        from mocapd.calibration.camera import CameraModel
+        """A camera without (a fitting) calibration: intrinsics from its ``hfov_deg``, made once
+        per camera and frame size (it is asked for on every frame)."""
+        key = (name, tuple(size_wh))
+        cm = self._fov_models.get(key)
+        if cm is None:
+            from mocapd.calibration.camera import CameraModel
 
-        return CameraModel.from_fov(name, tuple(size_wh), self.workers[name].cfg.hfov_deg)
+            cm = self._fov_models[key] = CameraModel.from_fov(name, key[1], self.workers[name].cfg.hfov_deg)
+        return cm
 
     def _lift_best(self, good: dict, present: dict, ts: int, seq: int) -> Keypoints3D:
         # best single view: most confident keypoints, then the highest total confidence

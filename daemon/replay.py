@@ -124,7 +124,8 @@ def replay_config(inputs: list[str | Path], base: Config | None = None, *, realt
         d["cameras"] = [{"name": n, "kind": "video", "path": str(p), "realtime": realtime,
                          "read_timeout_s": 5.0} for n, p in zip(ns, paths, strict=True)]
     d["rig"] = {**d["rig"], "calibration": None}
-    return validate_dict(d, base.source or "<replay>").model_copy(update={"source": base.source})
+    # (its own cameras: what the base config names on disk is not replay's business)
+    return validate_dict(d, base.source or "<replay>", check_files=False).model_copy(update={"source": base.source})
 
 
 def check_output_path(path: str | Path, option: str, inputs: list[str | Path] = ()) -> Path:

@@ -35,7 +35,7 @@ import numpy as np
 
 from mocapd.daemon.errors import MocapError
 from mocapd.fitting.refine import FitState
-from mocapd.fitting.rotations import quat_to_rotvec, rotvec_to_quat
+from mocapd.fitting.rotations import quat_nlerp, quat_to_rotvec, rotvec_to_quat
 from mocapd.fitting.streaming import MIN_KEYPOINTS
 
 log = logging.getLogger(__name__)
@@ -253,11 +253,8 @@ def _bridge(out: dict, seen: np.ndarray, body, betas) -> None:
         k = int(np.searchsorted(seen, t))
         p, n = seen[max(k - 1, 0)], seen[min(k, seen.size - 1)]
         a = 0.0 if n == p else (t - p) / (n - p)  # (p == n: before the first, after the last)
-        qp = rotvec_to_quat(out["poses"][p].reshape(24, 3))
-        qn = rotvec_to_quat(out["poses"][n].reshape(24, 3))
-        qn = np.where((qp * qn).sum(-1, keepdims=True) < 0, -qn, qn)
-        q = (1 - a) * qp + a * qn
-        q /= np.linalg.norm(q, axis=-1, keepdims=True)
+        q = quat_nlerp(rotvec_to_quat(out["poses"][p].reshape(24, 3)),
+                       rotvec_to_quat(out["poses"][n].reshape(24, 3)), a)
         out["poses"][t] = quat_to_rotvec(q).ravel()
         out["trans"][t] = (1 - a) * out["trans"][p] + a * out["trans"][n]
         out["scale"][t] = (1 - a) * out["scale"][p] + a * out["scale"][n]
@@ -273,9 +270,7 @@ def _state(out: dict, t: int) -> FitState:
 def _mean_state(a: FitState, b: FitState) -> FitState:
     """The midpoint of two fits: each joint's rotation halfway between (normalised quaternion
     mean, hemispheres aligned), scale and translation averaged (the shape is a's)."""
-    qa, qb = rotvec_to_quat(a.theta), rotvec_to_quat(b.theta)
-    q = qa + np.where((qa * qb).sum(-1, keepdims=True) < 0, -qb, qb)
-    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    q = quat_nlerp(rotvec_to_quat(a.theta), rotvec_to_quat(b.theta), 0.5)
     return FitState(quat_to_rotvec(q), a.betas, 0.5 * (a.scale + b.scale), 0.5 * (a.trans + b.trans))
 
 

@@ -24,6 +24,7 @@ __all__ = [
     "euler_to_rotmat",
     "quat_conjugate",
     "quat_multiply",
+    "quat_nlerp",
     "quat_normalize",
     "quat_to_rotmat",
     "quat_to_rotvec",
@@ -174,6 +175,15 @@ def quat_to_rotvec(q) -> np.ndarray:
 def rotmat_to_rotvec(R) -> np.ndarray:
     """Rotation matrix (..., 3, 3) -> axis-angle (..., 3), angle in [0, pi]."""
     return quat_to_rotvec(rotmat_to_quat(R))
+
+
+def quat_nlerp(q0, q1, w) -> np.ndarray:
+    """(..., 4) quaternions ``w`` of the way from q0 to q1 along the shorter arc, normalised
+    (nlerp: the same path as slerp, not at constant speed; w = 0.5 is the exact midpoint)."""
+    q0, q1 = _f64(q0), _f64(q1)
+    q1 = np.where((q0 * q1).sum(-1, keepdims=True) < 0, -q1, q1)
+    q = (1.0 - w) * q0 + w * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def quat_multiply(q1, q2) -> np.ndarray:

@@ -509,11 +509,15 @@ def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
     fitter = FakeFitter()
     comp = dataclasses.replace(make_components(rig, [FakeSink()], fitter, {"cam0": wrong}), lift=lift)
     pipe = Pipeline(config(1, calibrated=True), comp)
+    drawn = []  # what the preview projects the skeleton with
+    pipe.add_view_listener(lambda frame, kp: drawn.append(frame.camera_model))
     with caplog.at_level("ERROR"):
         pipe.start()
-        assert wait_until(lambda: len(fitter.fits) > 5)
+        assert wait_until(lambda: len(fitter.fits) > 5 and len(drawn) > 3)
     assert pipe.stop(3)
     assert "does not fit its frames" in caplog.text
-    used = seen[-1]  # (the first calls are the pipeline's warm-up)
-    assert used.size_wh == (W, H) and not np.allclose(used.K, wrong.K)
-    np.testing.assert_allclose(used.K, CameraModel.from_fov("cam0", (W, H), config(1).cameras[0].hfov_deg).K)
+    fov = CameraModel.from_fov("cam0", (W, H), config(1).cameras[0].hfov_deg)
+    for used in (seen[-1], drawn[-1]):  # (the first lifting calls are the pipeline's warm-up)
+        assert used.size_wh == (W, H) and not np.allclose(used.K, wrong.K)
+        np.testing.assert_allclose(used.K, fov.K)
+    assert seen[-1] is seen[-2]  # one model for the camera, not one built per frame

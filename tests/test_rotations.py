@@ -196,3 +196,17 @@ def test_rotmat_between():
     np.testing.assert_allclose(R[0] @ [1, 0, 0], [-1, 0, 0], atol=1e-12)
     np.testing.assert_allclose(R[1], np.eye(3))
     np.testing.assert_allclose(rt.rotmat_between([0, 0, 1.0], [0, 0, 3.0]), np.eye(3), atol=1e-15)
+
+
+def test_quat_nlerp_takes_the_shorter_arc_and_halves_exactly():
+    from scipy.spatial.transform import Rotation, Slerp
+
+    from mocapd.fitting.rotations import quat_nlerp, quat_to_rotvec, rotvec_to_quat
+
+    a, b = np.array([0.3, -0.2, 0.1]), np.array([-0.5, 0.9, 0.4])
+    qa, qb = rotvec_to_quat(a), rotvec_to_quat(b)
+    mid = quat_to_rotvec(quat_nlerp(qa, -qb, 0.5))  # -qb: the same rotation, the other hemisphere
+    want = Slerp([0, 1], Rotation.from_rotvec([a, b]))([0.5]).as_rotvec()[0]
+    np.testing.assert_allclose(mid, want, atol=1e-12)
+    np.testing.assert_allclose(quat_to_rotvec(quat_nlerp(qa, qb, 0.0)), a, atol=1e-12)
+    np.testing.assert_allclose(quat_to_rotvec(quat_nlerp(qa, qb, 1.0)), b, atol=1e-12)
