@@ -804,14 +804,23 @@ class Recording:
 
     @property
     def start_ns(self) -> int | None:
-        """The start on the messages' clock: the stored ``start_monotonic_ns``, unless it lies
-        more than a second after the earliest message (files ``mocapd replay`` wrote with a
-        wall-clock start and file-time messages): then the earliest message's time."""
+        """The start on the messages' clock (:func:`start_on_message_clock` of the stored
+        ``start_monotonic_ns`` and the earliest message)."""
         m = self.report.metadata.get("mocapd", {})
         start = int(m["start_monotonic_ns"]) if "start_monotonic_ns" in m else None
-        if start is not None and self.first_ns is not None and start - self.first_ns > START_SLACK_NS:
-            return self.first_ns
-        return start
+        if start is None or self.first_ns is None:
+            return start
+        return start_on_message_clock(start, self.first_ns)
+
+
+def start_on_message_clock(stored_ns: int | None, first_ns: int) -> int:
+    """A recording's start on its messages' clock: the stored ``start_monotonic_ns``, unless
+    there is none or it lies more than :data:`START_SLACK_NS` after the first message (files
+    ``mocapd replay`` wrote with a wall-clock start and file-time messages): then the first
+    message's time."""
+    if stored_ns is None or stored_ns - first_ns > START_SLACK_NS:
+        return int(first_ns)
+    return int(stored_ns)
 
 
 def read_calibration(path: str | Path) -> dict[str, CameraModel]:

@@ -25,7 +25,6 @@ from mocapd.daemon.errors import DeviceNotAvailable, RecordingError
 from mocapd.drivers.cameras.base import EndOfStream
 from mocapd.drivers.cameras.files import _TimelineSource
 from mocapd.drivers.recording import (
-    START_SLACK_NS,
     TOPIC_CALIBRATION,
     decode_calibration,
     decode_image,
@@ -33,6 +32,7 @@ from mocapd.drivers.recording import (
     image_topic,
     iter_recording,
     payload_ns,
+    start_on_message_clock,
 )
 
 log = logging.getLogger("mocapd.cameras")
@@ -102,13 +102,13 @@ class McapCamera(_TimelineSource):
                 mm = decode_image(nxt.payload, cv2.IMREAD_UNCHANGED)
                 if mm.shape[:2] == img.shape[:2]:
                     depth = mm.astype(np.float32) * 1e-3
-            if self._start_ns is None:
-                self._start_ns = t_rec
-            elif self._last_rec_ns is None and self._start_ns - t_rec > START_SLACK_NS:
-                log.warning("camera %s: recording %s stores a start %.3f s after its first frame "
-                            "(not on the frames' clock): playing from the first frame",
-                            self.name, self.cfg.path, (self._start_ns - t_rec) * 1e-9)
-                self._start_ns = t_rec
+            if self._last_rec_ns is None:  # this camera's first frame
+                start = start_on_message_clock(self._start_ns, t_rec)
+                if self._start_ns is not None and start != self._start_ns:
+                    log.warning("camera %s: recording %s stores a start %.3f s after its first frame "
+                                "(not on the frames' clock): playing from the first frame",
+                                self.name, self.cfg.path, (self._start_ns - t_rec) * 1e-9)
+                self._start_ns = start
             self._last_rec_ns = t_rec
             self._pending_depth = depth
             return img, t_rec - self._start_ns, {"recorded_ts_ns": t_rec, "recorded_seq": m.payload.get("seq")}
