@@ -20,10 +20,7 @@ def main(args) -> int:
     bad = 0
     for f in args.file:
         try:
-            cfg = load_config(f, check_files=True)
-            if not cfg.cameras:  # mocapd run refuses it (service.Service.start)
-                raise ConfigError(f"{f}: 1 problem(s) in config",
-                                  [(f, None, "cameras", "at least one [[cameras]] entry is needed to run")])
+            load_config(f, check_files=True)  # as mocapd run loads it (cameras needed too)
         except ConfigError as e:
             bad += 1
             if e.problems:

@@ -555,7 +555,8 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     is an existing file, whose folder relative paths resolve against; :func:`load_config`
     asks only for ``run``, its reload and ``check-config``) also checks what
     the config names on disk, as ``mocapd run`` would use it: camera files,
-    ``rig.calibration`` (read), ``recording.dir`` (when recording), DBC files, and builds
+    ``rig.calibration`` (read), ``recording.dir`` (when recording), DBC files, at least one
+    camera, and builds
     each enabled hardware output's driver. ``user_keys``: ``data`` holds only the keys a
     person wrote (a parsed file, :func:`load_config`), so an ``[[outputs]]`` key that its
     kind does not use is refused (a dict dumped from a Config holds every key)."""
@@ -688,6 +689,8 @@ def _check_cameras(data: dict, base: Config, probs: _Problems, check_files: bool
         out.append(c)
         if check_files and c.path and (why := _camera_file_problem(c)):
             probs.add(("cameras", i, "path"), why)
+    if check_files and not _entries(data, "cameras"):  # what mocapd run would have nothing to run on
+        probs.add(("cameras",), "at least one [[cameras]] entry is needed to run")
     return out
 
 

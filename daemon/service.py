@@ -213,9 +213,7 @@ class Service:
     def startup(self) -> None:
         """Load and validate the config (ConfigError names the key), start
         metrics, preview and the pipeline. READY=1 comes later, with the first frame."""
-        self.cfg = load_config(self.config_path, check_files=True)
-        if not self.cfg.cameras:
-            raise ConfigError(f"{self.cfg.source}: cameras: at least one [[cameras]] entry is needed")
+        self.cfg = load_config(self.config_path, check_files=True)  # (at least one camera, too)
         if logging.getLogger().level != logging.DEBUG:
             logging.getLogger().setLevel(getattr(logging, self.cfg.daemon.log_level.upper()))
         self._start_preview(self.cfg)
@@ -336,8 +334,6 @@ class Service:
         """Re-read the config; apply it when it validates, else keep the old one."""
         try:
             new = load_config(self.config_path, check_files=True)
-            if not new.cameras:
-                raise ConfigError(f"{new.source}: cameras: at least one [[cameras]] entry is needed")
         except ConfigError as e:
             self.reload_failures += 1
             log.error("reload refused, keeping the running config:\n%s", e)

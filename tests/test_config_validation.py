@@ -390,3 +390,10 @@ def test_verbs_that_read_a_section_do_not_check_the_files(tmp_path):
     assert _load_config(p).fitting.iters == 3
     keys = {key for _line, key, _msg in problems(p)}
     assert keys == {"cameras[0].path", "rig.calibration", "recording.dir"}
+
+
+def test_a_config_without_cameras_is_refused_for_run_only(tmp_path):
+    """run, its reload and check-config need a camera; the verbs that read a section do not."""
+    p = write(tmp_path, "[fitting]\niters = 4\n")
+    assert problems(p) == [(None, "cameras", "at least one [[cameras]] entry is needed to run")]
+    assert _load_config(p).fitting.iters == 4
