@@ -640,24 +640,11 @@ def _check_rig(r: RigConfig | None, base: Config, probs: _Problems) -> None:
 
 
 def _dir_problem(d: Path) -> str | None:
-    """Why new files cannot be written into folder ``d`` (made when missing), or None.
+    """Why new files cannot be written into folder ``d`` (nothing made there), or None."""
+    from mocapd.daemon.writable import write_problem
 
-    Tried, not guessed from permission bits (root passes those, /proc still refuses):
-    an empty folder is made and removed in ``d`` or, when ``d`` does not exist yet, in
-    its nearest existing parent."""
-    import os
-    import tempfile
-
-    p = d
-    try:
-        while not p.exists() and p.parent != p:
-            p = p.parent
-        if not p.is_dir():
-            return f"cannot make folder {d}: {p} is not a folder"
-        os.rmdir(tempfile.mkdtemp(prefix=".mocapd-check-", dir=p))
-    except OSError as e:
-        return f"cannot make or write folder {d}: {p}: {e.strerror or e}"
-    return None
+    why = write_problem(d, create=False)
+    return None if why is None else f"cannot make or write folder {d}: {why}"
 
 
 def _check_recording(r: RecordingConfig | None, base: Config, probs: _Problems) -> None:

@@ -26,13 +26,9 @@ the summary says where it stopped.
 from __future__ import annotations
 
 import dataclasses
-import io
 import logging
-import os
-import tempfile
 import threading
 import time
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -41,6 +37,7 @@ import numpy as np
 from mocapd.daemon.config import Config, load_config, validate_dict
 from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.daemon.pipeline import Components, FrameResult, Pipeline, default_components
+from mocapd.daemon.writable import save_npz_deterministic, write_problem
 from mocapd.fitting.types import N_KP
 
 log = logging.getLogger("mocapd.replay")
@@ -136,13 +133,8 @@ def check_output_path(path: str | Path, option: str, inputs: list[str | Path] = 
         raise ConfigError(f"{option} {p}: is a folder, not a file")
     if any(p.resolve() == Path(i).expanduser().resolve() for i in inputs):
         raise ConfigError(f"{option} {p}: is one of the inputs")
-    try:
-        p.parent.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".probe", dir=p.parent)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as e:
-        raise ConfigError(f"{option} {p}: cannot write there ({e.strerror or e})") from e
+    if (why := write_problem(p.parent)) is not None:
+        raise ConfigError(f"{option} {p}: cannot write there ({why})")
     return p
 
 
@@ -215,26 +207,6 @@ def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float
         "cameras": np.array(cameras, dtype="<U64"), "frame": np.array(frame, dtype="<U64"),
         "mocap_framerate": np.array(round(fps, 6)), "gender": np.array("neutral", dtype="<U16"),
     }
-
-
-def save_npz_deterministic(path: str | Path, arrays: dict) -> Path:
-    """An .npz numpy can load, byte-identical for identical arrays (fixed zip
-    dates, sorted members, stored uncompressed, no pickles)."""
-    path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
-            for name in sorted(arrays):
-                buf = io.BytesIO()
-                np.lib.format.write_array(buf, np.asarray(arrays[name]), allow_pickle=False)
-                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-                info.external_attr = 0o644 << 16
-                z.writestr(info, buf.getvalue())
-        tmp.replace(path)
-    except OSError as e:
-        raise MocapError(f"cannot write {path}: {e.strerror or e}") from e
-    return path
 
 
 # ------------------------------------------------------------------ run

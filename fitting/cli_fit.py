@@ -25,7 +25,6 @@ from __future__ import annotations
 import logging
 import os
 import sys
-import tempfile
 import time
 import zipfile
 import zlib
@@ -164,28 +163,24 @@ def output_path(out) -> Path:
     folder = p.parent
     if not folder.is_dir():
         raise MocapError(f"--out {out}: folder {folder} does not exist")
-    try:  # write a file there: permissions, ACLs and read-only mounts all answer
-        with tempfile.TemporaryFile(dir=folder):
-            pass
-    except OSError as e:
-        raise MocapError(f"--out {out}: cannot write in folder {folder} ({e.strerror or e})") from e
+    from mocapd.daemon.writable import write_problem
+
+    if (why := write_problem(folder)) is not None:
+        raise MocapError(f"--out {out}: cannot write in folder {folder} ({why})")
     if p.exists() and not os.access(p, os.W_OK):
         raise MocapError(f"--out {out}: {p} exists and is not writable")
     return p
 
 
 def _save(path: Path, arrays: dict) -> None:
-    """Write OUT next to its final name, then rename: an existing file is never left half
-    written."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    """Write OUT next to its final name, then rename (an existing file is never left half
+    written; byte-identical for identical arrays), as replay writes POSES.npz."""
+    from mocapd.daemon.writable import save_npz_deterministic
+
     try:
-        with open(tmp, "wb") as fh:  # a file object: numpy appends nothing to the name
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except OSError as e:
-        raise MocapError(f"--out {path}: cannot write ({e.strerror or e})") from e
-    finally:
-        tmp.unlink(missing_ok=True)  # gone after the rename; a partial file after a failure
+        save_npz_deterministic(path, arrays)
+    except MocapError as e:
+        raise MocapError(f"--out {path}: {e}") from e
 
 
 def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:

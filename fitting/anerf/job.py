@@ -306,13 +306,10 @@ def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None,
 
 def _writable_folder(out: Path) -> None:
     """Create the job's output folder and prove it takes a file; RecordingError naming it if not."""
-    probe = out / f".write-test.{os.getpid()}"
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise RecordingError(f"{out}: cannot write the job's output folder: {e.strerror or e}") from e
+    from mocapd.daemon.writable import write_problem
+
+    if (why := write_problem(out)) is not None:
+        raise RecordingError(f"{out}: cannot write the job's output folder: {why}")
 
 
 def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | None = None,

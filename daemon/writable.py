@@ -1,0 +1,64 @@
+"""Output files: whether new files can be written into a folder (tried, not guessed from
+permission bits: root passes those; /proc, read-only mounts and ACLs still refuse), one probe
+for every place that checks an output folder before work starts (config load, replay, fit,
+refine); and the one npz writer of replay's POSES.npz and ``mocapd fit``'s OUT."""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from mocapd.daemon.errors import MocapError
+
+__all__ = ["save_npz_deterministic", "write_problem"]
+
+
+def write_problem(folder: str | Path, create: bool = True) -> str | None:
+    """Why a new file cannot be written into ``folder`` (the system's reason, e.g. "Permission
+    denied"; callers name the folder and the option), or None.
+
+    ``create``: make the folder (and its parents) first and write a temporary file in it.
+    Without: leave nothing behind — an empty folder is made and removed in ``folder`` or,
+    when it does not exist yet, in its nearest existing parent (so its creation would
+    succeed)."""
+    d = Path(folder)
+    try:
+        if create:
+            d.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryFile(dir=d):
+                pass
+            return None
+        p = d
+        while not p.exists() and p.parent != p:
+            p = p.parent
+        if not p.is_dir():
+            return f"{p} is not a folder"
+        os.rmdir(tempfile.mkdtemp(prefix=".mocapd-check-", dir=p))
+    except OSError as e:
+        return str(e.strerror or e)
+    return None
+
+
+def save_npz_deterministic(path: str | Path, arrays: dict) -> Path:
+    """An .npz numpy can load, byte-identical for identical arrays (fixed zip
+    dates, sorted members, stored uncompressed, no pickles)."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
+            for name in sorted(arrays):
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.asarray(arrays[name]), allow_pickle=False)
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.external_attr = 0o644 << 16
+                z.writestr(info, buf.getvalue())
+        tmp.replace(path)
+    except OSError as e:
+        raise MocapError(f"cannot write {path}: {e.strerror or e}") from e
+    return path
