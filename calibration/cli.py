@@ -183,18 +183,11 @@ def _merge_into(out: Path, cams: dict, metadata: dict) -> tuple[dict, dict]:
 
 def _intrinsics(args) -> int:
     from mocapd.calibration.formats import save_calibration
-    from mocapd.calibration.intrinsics import (
-        calibrate_intrinsics,
-        image_out_problem,
-        missing_sources,
-    )
+    from mocapd.calibration.intrinsics import calibrate_intrinsics, image_out_problem
     from mocapd.daemon.errors import ConfigError
 
     board = _board(args)
     out = _out_toml(args.out)
-    missing = missing_sources(args.images)
-    if missing:
-        raise ConfigError(f"no such file or folder: {', '.join(missing)}")
     first = Path(args.images[0])
     folder = first.name if first.is_dir() else first.parent.name
     m = re.search(r"cam[_-]?\d+", folder, re.IGNORECASE)
@@ -203,10 +196,10 @@ def _intrinsics(args) -> int:
     why = image_out_problem(png)
     if why:
         raise ConfigError(f"--png {png}: {why}")
-    _merge_into(out, {}, {})  # an unreadable --out is said before the detection work, not after
+    cams, meta = _merge_into(out, {}, {})  # an unreadable --out is said before the detection work
+    # (calibrate_intrinsics names a source that does not exist before any detection, too)
     res = calibrate_intrinsics(args.images, board, name=name, progress=not args.no_progress, k3=args.k3,
                                png=png, every_s=args.every_s)
-    cams, meta = _merge_into(out, {}, {})
     old = cams.get(name)
     cam = res.camera if old is None else res.camera.with_pose(old.R, old.t)
     cams[name] = cam
