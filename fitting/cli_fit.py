@@ -92,26 +92,26 @@ def load_input(path) -> dict:
                 raise MocapError(f"{path}: {name} must be {shape}, got {a.shape}")
             out[name] = a
     if "dist" in d:
-        dist = _numbers(d["dist"], "dist", path).ravel()
-        if dist.size not in (4, 5, 8, 12, 14):
-            raise MocapError(f"{path}: dist must have 4, 5, 8, 12 or 14 OpenCV coefficients, "
-                             f"got {dist.size}")  # fmt: skip
-        if not np.isfinite(dist).all():
-            raise MocapError(f"{path}: dist holds NaN or inf")
         if "K" not in out:
             raise MocapError(f"{path}: dist needs K (and kp2d)")
-        out["dist"] = dist
+        out["dist"] = _numbers(d["dist"], "dist", path).ravel()
     if ("kp2d" in out) != ("K" in out):
         raise MocapError(f"{path}: kp2d and K go together (L2D needs both)")
-    if "K" in out:
+    if "K" in out:  # checked as a calibration's camera is (CameraModel), plus its last row
+        from mocapd.calibration.camera import CameraModel
+
         K = out["K"]
-        if not np.isfinite(K).all():
-            raise MocapError(f"{path}: K holds NaN or inf")
-        if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
-            raise MocapError(
-                f"{path}: K is not a camera matrix (need fx = K[0,0] > 0, fy = K[1,1] > 0 and "
-                f"last row (0, 0, 1); got fx {K[0, 0]:g}, fy {K[1, 1]:g}, last row {K[2].tolist()})"
-            )
+        try:
+            why = CameraModel("IN", K=K, dist=out.get("dist"), size_wh=(1, 1)).intrinsics_problems()
+        except ValueError as e:  # dist of a size OpenCV has no model for
+            raise MocapError(f"{path}: {e}") from e
+        if not np.array_equal(K[2], [0.0, 0.0, 1.0]):
+            why.append(f"last row must be (0, 0, 1), got {K[2].tolist()}")
+        bad_dist = [w for w in why if w.startswith("distortions")]
+        if bad_dist:
+            raise MocapError(f"{path}: dist unusable ({bad_dist[0]})")
+        if why:
+            raise MocapError(f"{path}: K is not a camera matrix ({'; '.join(why)})")
     if "conf" in out:
         conf = out["conf"]
         bad = ~np.isfinite(conf)
