@@ -375,3 +375,13 @@ def test_help(capsys):
         main(["fit", "--help"])
     assert e.value.code == 0
     assert "--iters" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("dist,what", [([np.nan, 0, 0, 0, 0], "dist unusable"), ([0.1, 0.0, 0.0], "dist must have")])
+def test_bad_distortion_refused(tmp_path, body_file, capsys, dist, what):
+    _, _, _, kp = _seq(2)
+    K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+    inp = tmp_path / "in.npz"
+    np.savez(inp, kp3d=kp, kp2d=np.zeros((2, 26, 2)), K=K, dist=np.array(dist))
+    assert _fit(inp, tmp_path / "o.npz", body_file) == 2
+    _one_error_line(capsys, what)
