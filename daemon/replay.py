@@ -323,19 +323,18 @@ def check_inputs(cfg: Config, components: Components) -> None:
     starts: a file that cannot be opened or decoded fails here. Raises MocapError
     naming the camera and the file."""
     for c in cfg.cameras:
+        src = None
         try:
             src = components.open_camera(c, None)
-        except MocapError as e:
-            raise MocapError(f"cannot replay: {e}") from e
-        try:
             src.open()
         except MocapError as e:
             raise MocapError(f"cannot replay: {e}") from e
         finally:
-            try:
-                src.close()
-            except Exception as e:  # noqa: BLE001 - only a probe
-                log.debug("camera %s: close after the check failed: %s", c.name, e)
+            if src is not None:
+                try:
+                    src.close()
+                except Exception as e:  # noqa: BLE001 - only a probe
+                    log.debug("camera %s: close after the check failed: %s", c.name, e)
 
 
 def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = None,
