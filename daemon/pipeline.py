@@ -752,6 +752,8 @@ class Pipeline:
                 self._grouper = self.comp.make_grouper(*args)
         self._sinks = list(self.comp.build_sinks([o for o in c.outputs if o.enabled],
                                                  Path(c.source).resolve().parent if c.source else Path.cwd()))
+        for s in self._sinks:  # replay --fast: the file sinks keep every pose (submit waits)
+            s.lossless = self.lossless
         self._fanout = self.comp.make_fanout(self._sinks)
         self._fanout.start()
         if c.recording.enabled or self.recording_path is not None:

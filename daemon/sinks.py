@@ -50,14 +50,21 @@ class _RateMeter:
 
 
 class Sink:
-    """Base of every sink: a thread, a bounded drop-oldest queue, counters."""
+    """Base of every sink: a thread, a bounded drop-oldest queue, counters.
+
+    ``lossless`` (set for ``mocapd replay --fast``, where nothing is live): a sink that
+    ``keeps_every_pose`` (the file sinks) makes :meth:`submit` wait for room instead of
+    dropping, up to ``LOSSLESS_WAIT_S`` (then it drops and counts, as live)."""
 
     kind = "sink"
+    keeps_every_pose = False
+    LOSSLESS_WAIT_S = 30.0
 
     def __init__(self, name: str, queue_len: int = 4) -> None:
         self.name = name
         self._queue: deque[BodyPose] = deque()
         self._queue_len = max(1, int(queue_len))
+        self.lossless = False
         self._cv = threading.Condition()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -78,9 +85,17 @@ class Sink:
         self._thread.start()
 
     def submit(self, pose: BodyPose) -> None:
-        """Queue a pose; never blocks (drops the oldest when full)."""
+        """Queue a pose; never blocks (drops the oldest when full), except a lossless sink
+        that keeps every pose: it waits for room while its thread runs and its device (the
+        file) is open."""
         with self._cv:
             self.submitted += 1
+            if self.lossless and self.keeps_every_pose and len(self._queue) >= self._queue_len:
+                end = time.monotonic() + self.LOSSLESS_WAIT_S
+                while (len(self._queue) >= self._queue_len and not self._stop.is_set()
+                       and self._thread is not None and self._thread.is_alive()
+                       and getattr(self, "connected", True) and (left := end - time.monotonic()) > 0):  # fmt: skip
+                    self._cv.wait(min(left, 0.5))
             if len(self._queue) >= self._queue_len:
                 self._queue.popleft()
                 self.drops += 1
@@ -114,7 +129,10 @@ class Sink:
         with self._cv:
             if not self._queue and not self._stop.is_set():
                 self._cv.wait(timeout)
-            return self._queue.popleft() if self._queue else None
+            if not self._queue:
+                return None
+            self._cv.notify_all()  # room for a lossless submit()
+            return self._queue.popleft()
 
     def _pop_latest(self) -> BodyPose | None:
         """Newest queued pose; older ones are superseded (not counted as drops)."""

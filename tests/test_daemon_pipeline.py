@@ -521,3 +521,17 @@ def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
         assert used.size_wh == (W, H) and not np.allclose(used.K, wrong.K)
         np.testing.assert_allclose(used.K, fov.K)
     assert seen[-1] is seen[-2]  # one model for the camera, not one built per frame
+
+
+@pytest.mark.parametrize("lossless", [True, False])
+def test_lossless_pipeline_makes_its_sinks_lossless(lossless):
+    """replay --fast: the file sinks wait for room instead of dropping (Sink.submit)."""
+    rig = FakeRig(fps=100, n_frames=5, file_time=True)
+    sink = FakeSink(queue_len=100)
+    pipe = Pipeline(config(1), make_components(rig, [sink]), lossless=lossless)
+    pipe.start()
+    try:
+        assert sink.lossless is lossless
+    finally:
+        pipe.wait_done(5)
+        pipe.stop(2)

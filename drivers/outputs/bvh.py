@@ -184,6 +184,7 @@ class BvhWriter:
 
 class BvhSink(EventSink):
     kind = "bvh"
+    keeps_every_pose = True
 
     def __init__(self, cfg, path: Path) -> None:
         super().__init__(cfg.sink_name, max(cfg.queue, 64))  # files want every pose: a deeper queue
