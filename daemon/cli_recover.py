@@ -5,12 +5,14 @@ An AMASS sink writes its take to a journal beside the npz as it comes (see
 left. The next sink on the same path recovers it by itself; this verb does it now, or
 for a path no sink uses any more. Each npz goes beside its journal (the take's own
 name when that is free, else the next take number); the journal is removed once the npz
-is on disk. Exit status 0 when every file was recovered, 1 when one is still being
-written (locked by a running sink) or held no frame, 2 on an error (named).
+is on disk. Every file is tried; exit status 0 when each was recovered, 1 when one is
+still being written (locked by a running sink) or held no frame (then it is removed), 2
+when one is not a journal or cannot be read or written (named; it is kept).
 """
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 
@@ -20,14 +22,20 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
+    from mocapd.daemon.errors import RecordingError
     from mocapd.drivers.outputs.amass import recover
 
     rc = 0
-    for j in args.journals:
-        dest = recover(j)
+    for j in args.journals:  # each file on its own: one bad file does not stop the others
+        try:
+            dest, why = recover(j)
+        except RecordingError as e:
+            print(f"mocapd recover: error: {e}", file=sys.stderr)
+            rc = 2
+            continue
         if dest is None:
-            print(f"{j}: not recovered (still being written by a running sink, or no frame in it)")
-            rc = 1
+            print(f"{j}: not recovered: {why}")
+            rc = max(rc, 1)
         else:
             print(f"{j} -> {dest}")
     return rc

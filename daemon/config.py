@@ -741,7 +741,23 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
                 Retargeter(o.channels)
             except (MocapError, ValueError, ArithmeticError) as e:
                 probs.add(("outputs", i), str(e))
+    _check_file_outputs(data, base, probs)
     return out
+
+
+def _check_file_outputs(data: dict, base: Config, probs: _Problems) -> None:
+    """Two enabled file outputs (bvh, amass) on one path would fight over one take."""
+    seen: dict[Path, int] = {}
+    for i, raw in enumerate(_entries(data, "outputs")):
+        o = _valid(OutputConfig, raw)
+        if o is None or not o.enabled or o.kind not in ("bvh", "amass") or not o.path:
+            continue
+        p = _resolve(base, o.path).resolve()
+        if p in seen:
+            probs.add(("outputs", i, "path"), f"{p} is also outputs[{seen[p]}].path: two file outputs "
+                      "cannot write one take (give each its own path)")  # fmt: skip
+        else:
+            seen[p] = i
 
 
 def _check_kind_keys(raw: dict, kind: str, loc: tuple, probs: _Problems) -> None:

@@ -65,6 +65,7 @@ class Sink:
         self._queue: deque[BodyPose] = deque()
         self._queue_len = max(1, int(queue_len))
         self.lossless = False
+        self._open_failed = False  # the last attempt to open the device failed (no lossless wait)
         self._cv = threading.Condition()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -87,14 +88,14 @@ class Sink:
     def submit(self, pose: BodyPose) -> None:
         """Queue a pose; never blocks (drops the oldest when full), except a lossless sink
         that keeps every pose: it waits for room while its thread runs and its device (the
-        file) is open."""
+        file) is open or opening."""
         with self._cv:
             self.submitted += 1
             if self.lossless and self.keeps_every_pose and len(self._queue) >= self._queue_len:
                 end = time.monotonic() + self.LOSSLESS_WAIT_S
                 while (len(self._queue) >= self._queue_len and not self._stop.is_set()
                        and self._thread is not None and self._thread.is_alive()
-                       and getattr(self, "connected", True) and (left := end - time.monotonic()) > 0):  # fmt: skip
+                       and not self._open_failed and (left := end - time.monotonic()) > 0):  # fmt: skip
                     self._cv.wait(min(left, 0.5))
             if len(self._queue) >= self._queue_len:
                 self._queue.popleft()
@@ -169,6 +170,8 @@ class EventSink(Sink):
     def _open(self) -> None: ...
     def _handle(self, pose: BodyPose) -> None: ...
     def _close(self) -> None: ...
+    def _idle(self) -> None:
+        """Called when no pose came for a while (0.2 s): a file sink flushes what it holds."""
 
     def _run(self) -> None:
         backoff = 0.1
@@ -177,7 +180,9 @@ class EventSink(Sink):
                 try:
                     self._open()
                     self.connected, backoff = True, 0.1
-                except (DeviceError, OSError) as e:
+                    self._open_failed = False
+                except (MocapError, OSError) as e:  # reported and retried, never fatal
+                    self._open_failed = True
                     self._error(e)
                     log.warning("sink %s: open failed (%s), retry in %.1f s", self.name, e, backoff)
                     self._stop.wait(backoff)
@@ -185,6 +190,10 @@ class EventSink(Sink):
                     continue
             pose = self._pop(0.2)
             if pose is None:
+                try:
+                    self._idle()
+                except (MocapError, OSError) as e:
+                    self._error(e)
                 continue
             try:
                 self._handle(pose)

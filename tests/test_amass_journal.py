@@ -108,12 +108,12 @@ def test_torn_last_record_is_dropped(tmp_path):
     for p in _poses(12):
         w.write(p)
     w.flush()
-    w._f.close()  # the process dies: its descriptor (and lock) go
+    w._release()  # the process dies: its descriptor (and lock) go
     j = journal_of(tmp_path / "t.npz")
     with open(j, "r+b") as f:  # killed in the middle of the 12th record
         f.truncate(os.path.getsize(j) - 100)
     assert len(read_journal(j)[1]) == 11
-    out = recover(j)
+    out, _ = recover(j)
     z = np.load(out)
     assert z["poses"].shape == (11, 72) and float(z["mocap_framerate"]) == 50.0
 
@@ -125,7 +125,7 @@ def test_a_live_take_is_not_touched(tmp_path):
     for p in _poses(5):
         a.write(p)
     a.flush()
-    assert recover(a.journal) is None  # locked
+    assert recover(a.journal) == (None, "still being written by a running sink")
     (s,) = build_sinks([OutputConfig(kind="amass", path="take.npz")], config_dir=tmp_path)
     s.start()
     for p in _poses(3):
@@ -162,7 +162,7 @@ def test_a_failed_npz_write_keeps_the_journal(tmp_path):
         w.close()
     assert len(read_journal(journal_of(dest))[1]) == 6
     dest.rmdir()
-    assert np.load(recover(journal_of(dest)))["poses"].shape == (6, 72)
+    assert np.load(recover(journal_of(dest))[0])["poses"].shape == (6, 72)
 
 
 def test_time_flush(tmp_path, monkeypatch):
@@ -199,3 +199,144 @@ def wait_connected(s, timeout=5.0):
     while not s.connected and time.monotonic() < end:
         time.sleep(0.005)
     return s.connected
+
+
+def test_two_sinks_on_one_path_each_keep_their_take(tmp_path):
+    """The name is reserved when a sink opens (its journal), not at its first frame."""
+    sinks = [build_sinks([OutputConfig(kind="amass", path="take.npz")], config_dir=tmp_path)[0]
+             for _ in range(2)]  # fmt: skip
+    for s in sinks:
+        s.start()
+    for s in sinks:
+        assert wait_connected(s)
+    for s, n in zip(sinks, (30, 20), strict=True):
+        feed(s, _poses(n))
+    for s in sinks:
+        s.stop(2.0)
+    got = sorted((Path(s.stats()["path"]).name, np.load(s.stats()["path"])["poses"].shape[0]) for s in sinks)
+    assert got == [("take-2.npz", 20), ("take.npz", 30)]
+    assert all(s.stats()["errors"] == 0 for s in sinks)
+    assert not list(tmp_path.glob("*.partial")) and not list(tmp_path.glob("*.tmp"))
+
+
+def test_check_config_refuses_two_file_outputs_on_one_path(tmp_path):
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.errors import ConfigError
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[[outputs]]\nkind = "amass"\npath = "out/take.npz"\n\n'
+                   '[[outputs]]\nkind = "amass"\npath = "./out/../out/take.npz"\n')  # fmt: skip
+    with pytest.raises(ConfigError, match=r"outputs\[1\]\.path.*also outputs\[0\]\.path"):
+        load_config(cfg)
+
+
+def test_lossless_waits_while_the_sink_is_still_opening(tmp_path, monkeypatch):
+    real = amass.recover_leftovers
+    monkeypatch.setattr(amass, "recover_leftovers", lambda p: (time.sleep(0.5), real(p))[1])
+    (s,) = build_sinks([OutputConfig(kind="amass", path="slow.npz")], config_dir=tmp_path)
+    s.lossless = True
+    s._queue_len = 4
+    s.start()
+    for p in _poses(100):
+        s.submit(p)
+    s.stop(5.0)
+    assert s.stats()["drops"] == 0 and np.load(tmp_path / "slow.npz")["poses"].shape == (100, 72)
+
+
+def test_a_journal_without_frames_is_removed(tmp_path, capsys):
+    """A crash before the first flush leaves an empty (or header-torn) journal: it never
+    blocks the name."""
+    (tmp_path / "take.npz.partial").write_bytes(b"")
+    (tmp_path / "other.npz.partial").write_bytes(b'{"magic": "mocapd-am')
+    assert cli_main(["recover", str(tmp_path / "other.npz.partial")]) == 1
+    assert "no frame" in capsys.readouterr().out and not (tmp_path / "other.npz.partial").exists()
+    (s,) = build_sinks([OutputConfig(kind="amass", path="take.npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, _poses(5))
+    s.stop(2.0)
+    assert Path(s.stats()["path"]).name == "take.npz"
+    assert not list(tmp_path.glob("*.partial"))
+
+
+def test_a_full_disk_keeps_the_take_and_the_journal_whole(tmp_path, monkeypatch):
+    """Writes refused for a while (a disk full, a half-written record): the journal is cut
+    back to its last whole record, the frames wait in memory, one take, nothing garbled."""
+    real = os.write
+    state = {"fail": False}
+
+    def write(fd, data):
+        if state["fail"]:
+            real(fd, bytes(data)[: len(data) // 2])  # part of it lands, then the disk is full
+            raise OSError(28, "No space left on device")
+        return real(fd, data)
+
+    monkeypatch.setattr(amass.os, "write", write)
+    monkeypatch.setattr(amass, "FLUSH_S", 0.0)
+    (s,) = build_sinks([OutputConfig(kind="amass", path="full.npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, _poses(40))
+    time.sleep(0.3)
+    state["fail"] = True
+    feed(s, _poses(40, t0=10**9))
+    time.sleep(0.3)
+    assert s.stats()["errors"] > 0 and s.connected  # reported, the same take goes on
+    state["fail"] = False
+    feed(s, _poses(40, t0=2 * 10**9))
+    s.stop(2.0)
+    z = np.load(tmp_path / "full.npz")
+    t = np.concatenate([[p.timestamp_ns for p in _poses(40, t0=k * 10**9)] for k in range(3)])
+    np.testing.assert_array_equal(z["timestamps_ns"], t)
+    assert set(z["tracking"]) == {"tracking", "lost"}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["full.npz"]
+
+
+def test_idle_flush(tmp_path, monkeypatch):
+    """No pose for a while (the camera stopped): what came is on disk within FLUSH_S."""
+    monkeypatch.setattr(amass, "FLUSH_S", 0.1)
+    (s,) = build_sinks([OutputConfig(kind="amass", path="idle.npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, _poses(45))
+    time.sleep(0.6)
+    assert len(read_journal(tmp_path / "idle.npz.partial")[1]) == 45
+    s.stop(2.0)
+
+
+def test_recover_goes_on_after_a_bad_file_and_handles_odd_names(tmp_path, capsys):
+    a = _crashed_take(tmp_path, 10)
+    j = journal_of(a)
+    odd = tmp_path / "take[1].npz.partial"
+    j.rename(odd)
+    bad = tmp_path / "bad.npz.partial"
+    bad.write_text("{not json}\n")
+    b = _crashed_take(tmp_path, 12)
+    assert cli_main(["recover", str(bad), str(journal_of(b))]) == 2
+    assert np.load(b)["poses"].shape == (12, 72)  # the good one after the bad one
+    capsys.readouterr()
+    # a sink on a path with glob characters recovers its own leftover
+    (s,) = build_sinks([OutputConfig(kind="amass", path="take[1].npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, _poses(3))
+    s.stop(2.0)
+    assert np.load(tmp_path / "take[1].npz")["poses"].shape == (10, 72)
+    assert Path(s.stats()["path"]).name == "take[1]-2.npz"
+
+
+def test_a_crash_after_the_npz_is_in_place_does_not_duplicate_it(tmp_path):
+    w = AmassWriter(tmp_path / "d.npz")
+    for p in _poses(8):
+        w.write(p)
+    w.flush()
+    copy = w.journal.read_bytes()
+    w.close()
+    w.journal.write_bytes(copy)  # the journal as a crash between rename and unlink left it
+    assert recover(w.journal) == (tmp_path / "d.npz", "")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
+
+
+def test_a_dead_process_temporary_file_is_removed(tmp_path):
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()  # fmt: skip
+    (tmp_path / f"take.npz.{dead}.tmp").write_bytes(b"half an npz")
+    (tmp_path / f"take.npz.{os.getpid()}.tmp").write_bytes(b"ours, being written")
+    amass.recover_leftovers(tmp_path / "take.npz")
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"take.npz.{os.getpid()}.tmp"]

@@ -9,20 +9,26 @@ global scale: posed point = scale * model point + trans; 1.0 for plain
 SMPL), ``tracking`` (T,) str. Non-finite poses are skipped.
 
 An npz can only be written whole, so the take goes to a journal as it comes,
-``<take>.npz.partial`` beside it (fixed-size binary records after a one-line JSON
-header, flushed every ``FLUSH_FRAMES`` frames and at least every ``FLUSH_S`` seconds,
-fsync'd): memory stays flat however long the take, and a crash (SIGKILL, power loss)
-loses at most the last flush interval. At close the npz is written from the journal
-(atomically: a temporary file, then rename) and the journal removed. A journal left
-by a crash is turned into its npz by the next AMASS sink that starts on the same
-path (:func:`recover_leftovers`) or by ``mocapd recover FILE.npz.partial``; a live
-journal is held under an exclusive ``flock``, so recovery never touches a take that
-is still being written (a SIGHUP reload builds the new sink while the old one closes).
+``<take>.npz.partial`` beside it: a one-line JSON header, then fixed-size binary records, appended and fsync'd every
+``FLUSH_FRAMES`` frames and at least every ``FLUSH_S`` seconds (also while no pose
+comes: the sink's idle tick). Memory stays flat however long the take, and a crash
+(SIGKILL, power loss) loses at most the last flush interval. The journal is created,
+under an exclusive ``flock``, when the sink opens: the take's name is reserved from
+then on, and recovery never touches a journal a running sink holds (a SIGHUP reload
+builds the new sink while the old one closes; a second process on the same path takes
+the next name). At close the npz is written from the journal (a temporary file of this
+process, then rename) and the journal removed. A journal left by a crash becomes its
+npz when the next AMASS sink opens on the same path (:func:`recover_leftovers`) or
+with ``mocapd recover FILE.npz.partial``; an empty one (a crash before the first
+frame) is removed. A write error (a full disk) keeps the take: the journal is cut back
+to its last whole record, the frames stay buffered (up to ``MAX_BUFFERED``; beyond, the
+oldest are counted as ``lost``) and the write is retried every ``FLUSH_S``.
 """
 
 from __future__ import annotations
 
 import fcntl
+import glob
 import json
 import logging
 import os
@@ -43,7 +49,9 @@ _MAGIC = "mocapd-amass-journal"
 _VERSION = 1
 FLUSH_FRAMES = 30
 FLUSH_S = 1.0
+MAX_BUFFERED = 36_000  # frames held while the disk refuses them (10 min at 60 fps, ~30 MB)
 _TRACKING_BYTES = 16
+_HEADER_MAX = 4096
 
 
 def journal_of(path: Path) -> Path:
@@ -65,10 +73,11 @@ def _framerate(fps: float | None, t_ns: np.ndarray) -> float:
 
 
 def _write_npz(path: Path, rec: np.ndarray, fps: float | None, gender: str, n_betas: int) -> None:
-    """The npz of records ``rec`` (the journal's dtype), atomically."""
+    """The npz of records ``rec`` (the journal's dtype), atomically (a temporary file of
+    this process beside it, then rename)."""
     T = len(rec)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     betas = rec["betas"].reshape(T, n_betas)
     try:
         with open(tmp, "wb") as f:
@@ -86,40 +95,60 @@ def _write_npz(path: Path, rec: np.ndarray, fps: float | None, gender: str, n_be
         raise RecordingError(f"{path}: cannot write npz: {e}") from e
 
 
-def read_journal(journal: Path) -> tuple[dict, np.ndarray]:
+def read_journal(journal: Path) -> tuple[dict | None, np.ndarray | None]:
     """-> (header, records) of a journal; a torn last record (a crash mid-write) is dropped.
+    (None, None): no header yet (created, then a crash before the first frame).
     RecordingError names the file when it is not a journal."""
     try:
         with open(journal, "rb") as f:
-            line = f.readline(4096)
+            line = f.readline(_HEADER_MAX)
             body = f.read()
     except OSError as e:
         raise RecordingError(f"{journal}: cannot read: {e}") from e
+    start = b'{"magic": "' + _MAGIC.encode()
+    if not line or (not line.endswith(b"\n") and not body and (start.startswith(line) or line.startswith(start))):
+        return None, None  # empty, or the header cut off while it was being written
     try:
         head = json.loads(line)
         if head.get("magic") != _MAGIC or head.get("version") != _VERSION:
             raise ValueError("not a version 1 journal")
         nb = int(head["n_betas"])
-    except (ValueError, KeyError, TypeError) as e:
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
         raise RecordingError(f"{journal}: not an mocapd AMASS journal ({e})") from e
     dt = _record_dtype(nb)
     n = len(body) // dt.itemsize
     return head, np.frombuffer(body[: n * dt.itemsize], dtype=dt)
 
 
-def _try_lock(f) -> bool:
+def _lock_same_file(fd: int, path: Path, block: bool) -> bool:
+    """Exclusive flock on ``fd``, and ``path`` still names that file (a recovery may have
+    removed it between its open and the lock). False: someone else holds it, or gone."""
     try:
-        fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        return True
+        fcntl.flock(fd, fcntl.LOCK_EX | (0 if block else fcntl.LOCK_NB))
     except BlockingIOError:
+        return False
+    try:
+        return os.stat(path).st_ino == os.fstat(fd).st_ino
+    except FileNotFoundError:
         return False
 
 
-def recover(journal: Path) -> Path | None:
+def _same_take(npz: Path, rec: np.ndarray) -> bool:
+    """``npz`` already holds exactly these records' frames (a crash after the npz was
+    renamed into place, before its journal was removed)."""
+    try:
+        with np.load(npz) as z:
+            return np.array_equal(z["timestamps_ns"], rec["t"]) and np.array_equal(z["poses"], rec["poses"])
+    except (OSError, KeyError, ValueError):
+        return False
+
+
+def recover(journal: Path) -> tuple[Path | None, str]:
     """The npz of a journal a crashed take left, written beside it (its own name when that
     is free, else the next take number); the journal is removed once the npz is on disk.
-    -> the npz path, or None when the journal is live (locked by a running sink) or held
-    no frame (then it is removed)."""
+    -> (npz path, "") or (None, why not): still being written (a running sink holds it),
+    or no frame in it (then it is removed). RecordingError names a file that is not a
+    journal (it is kept)."""
     journal = Path(journal)
     if not journal.name.endswith(JOURNAL_SUFFIX):
         raise RecordingError(f"{journal}: not a journal (the name must end in {JOURNAL_SUFFIX})")
@@ -128,30 +157,50 @@ def recover(journal: Path) -> Path | None:
     except OSError as e:
         raise RecordingError(f"{journal}: cannot open: {e}") from e
     with f:
-        if not _try_lock(f):
-            return None
+        if not _lock_same_file(f.fileno(), journal, block=False):
+            return None, "still being written by a running sink"
         head, rec = read_journal(journal)
-        if not len(rec):
+        final = journal.with_name(journal.name[: -len(JOURNAL_SUFFIX)])
+        if rec is None or not len(rec):
             journal.unlink(missing_ok=True)
-            return None
-        dest = take_path(journal.with_name(journal.name[: -len(JOURNAL_SUFFIX)]), reserve=JOURNAL_SUFFIX,
-                         self_reserved=journal)  # fmt: skip
+            return None, "no frame in it: removed"
+        if final.exists() and _same_take(final, rec):
+            journal.unlink(missing_ok=True)
+            return final, ""
+        dest = take_path(final, reserve=JOURNAL_SUFFIX, self_reserved=journal)
         _write_npz(dest, rec, head.get("fps"), str(head.get("gender", "neutral")), int(head["n_betas"]))
         journal.unlink(missing_ok=True)
     log.warning("recovered %d frames of an interrupted AMASS take from %s into %s", len(rec),
                 journal.name, dest.name)  # fmt: skip
-    return dest
+    return dest, ""
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def recover_leftovers(path: Path) -> list[Path]:
     """Recover every journal an interrupted take on ``path`` left (``<stem>*<suffix>.partial``
-    beside it) that no running sink holds. -> the npz files written."""
+    beside it) that no running sink holds, and remove the temporary npz files of dead
+    processes. -> the npz files written."""
     out = []
-    if not path.parent.is_dir():
+    d = path.parent
+    if not d.is_dir():
         return out
-    for j in sorted(path.parent.glob(f"{path.stem}*{path.suffix}{JOURNAL_SUFFIX}")):
+    pat = f"{glob.escape(path.stem)}*{glob.escape(path.suffix)}"
+    for tmp in d.glob(f"{pat}.*.tmp"):
+        pid = tmp.name[: -len(".tmp")].rsplit(".", 1)[-1]
+        if pid.isdigit() and not _pid_alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+    for j in sorted(d.glob(f"{pat}{JOURNAL_SUFFIX}")):
         try:
-            p = recover(j)
+            p, _why = recover(j)
         except RecordingError as e:
             log.warning("cannot recover %s: %s", j, e)
             continue
@@ -160,83 +209,139 @@ def recover_leftovers(path: Path) -> list[Path]:
     return out
 
 
+def open_journal(path: Path) -> tuple[Path, int]:
+    """Create and lock the journal of a new take on ``path`` (or on the next free take
+    name: never over an earlier take, nor a journal being written). -> (npz path, fd)."""
+    for _ in range(100):
+        dest = take_path(path, reserve=JOURNAL_SUFFIX)
+        j = journal_of(dest)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            fd = os.open(j, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        except FileExistsError:
+            continue  # another sink took that name just now
+        if _lock_same_file(fd, j, block=True):
+            return dest, fd
+        os.close(fd)  # removed by a recovery between the create and the lock: next name
+    raise RecordingError(f"{path}: no free take name for the journal")
+
+
 class AmassWriter:
     """One take: ``write(pose)`` as they come (to the journal), ``flush()``, ``close()``
-    (the npz, then the journal removed). Nothing is created before the first frame."""
+    (the npz, then the journal removed). The journal is created and locked here, at once
+    (:func:`open_journal`): its header follows with the first frame."""
 
     def __init__(self, path: str | Path, fps: float | None = None, gender: str = "neutral") -> None:
-        self.path = Path(path)  # the npz (may be moved before close); the journal stays
-        self.journal = journal_of(self.path)
+        self.path, self._fd = open_journal(Path(path))  # the npz (may be moved before close)
+        self.journal = journal_of(self.path)  # fixed for the take
         self.fps, self.gender = fps, gender
         self.frames = 0
         self.skipped = 0
-        self._f = None
+        self.lost = 0
         self._dtype: np.dtype | None = None
         self._n_betas = 10
         self._buf: list[tuple] = []
-        self._flushed_at = 0.0
+        self._good = 0  # journal bytes known whole
+        self._flushed_at = time.monotonic()
 
-    def _start(self, n_betas: int) -> None:
+    def _header(self, n_betas: int) -> None:
         self._n_betas = n_betas
         self._dtype = _record_dtype(n_betas)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            self._f = open(self.journal, "xb")  # noqa: SIM115 - kept open for the take
-        except OSError as e:
-            raise RecordingError(f"{self.journal}: cannot write the take's journal: {e}") from e
-        _try_lock(self._f)
         head = {"magic": _MAGIC, "version": _VERSION, "n_betas": n_betas, "fps": self.fps,
                 "gender": self.gender, "npz": self.path.name}  # fmt: skip
-        self._f.write((json.dumps(head) + "\n").encode())
-        self._flushed_at = time.monotonic()
+        line = (json.dumps(head) + "\n").encode()
+        if len(line) > _HEADER_MAX:
+            raise RecordingError(f"{self.journal}: header too long")
+        self._append(line)
+
+    def _append(self, data: bytes) -> None:
+        """Append and fsync (unbuffered: nothing half-written waits in a buffer); on an
+        error the journal is cut back to its last whole part."""
+        try:
+            view = memoryview(data)
+            off = 0
+            while off < len(view):
+                off += os.write(self._fd, view[off:])
+            os.fsync(self._fd)
+        except OSError as e:
+            try:
+                os.ftruncate(self._fd, self._good)
+                os.lseek(self._fd, self._good, os.SEEK_SET)
+            except OSError:
+                pass
+            raise RecordingError(f"{self.journal}: cannot append ({e}); {len(self._buf)} frames kept "
+                                 "in memory, retried") from e  # fmt: skip
+        self._good += len(data)
 
     def write(self, pose) -> bool:
         if not pose.is_finite():
             self.skipped += 1
+            self.flush_if_due()
             return False
         aa, _, tr = to_yup(pose)
         betas = np.asarray(pose.betas, dtype=np.float64).ravel()
-        if self._f is None:
-            self._start(betas.size)
+        if self._dtype is None:
+            self._n_betas, self._dtype = betas.size, _record_dtype(betas.size)
         if betas.size != self._n_betas:
             raise RecordingError(f"{self.path}: {betas.size} betas in a take of {self._n_betas}")
         self._buf.append((int(pose.timestamp_ns), aa.reshape(72), tr, float(pose.scale), betas,
                           str(pose.tracking).encode("ascii", "replace")[:_TRACKING_BYTES]))  # fmt: skip
         self.frames += 1
-        if len(self._buf) >= FLUSH_FRAMES or time.monotonic() - self._flushed_at >= FLUSH_S:
+        if len(self._buf) > MAX_BUFFERED:
+            drop = len(self._buf) - MAX_BUFFERED
+            del self._buf[:drop]
+            self.lost += drop
+            self.frames -= drop
+        if len(self._buf) >= FLUSH_FRAMES:
             self.flush()
+        else:
+            self.flush_if_due()
         return True
 
+    def flush_if_due(self) -> None:
+        if self._buf and time.monotonic() - self._flushed_at >= FLUSH_S:
+            self.flush()
+
     def flush(self) -> None:
-        """The buffered frames onto the disk (journal appended, fsync'd)."""
-        if self._f is None:
+        """The buffered frames onto the disk (journal appended, fsync'd); the header with
+        the first. A refused write keeps them buffered (RecordingError; retried)."""
+        if not self._buf or self._fd is None:
             return
-        if self._buf:
-            self._f.write(np.array(self._buf, dtype=self._dtype).tobytes())
-            self._buf.clear()
-        self._f.flush()
-        os.fsync(self._f.fileno())
-        self._flushed_at = time.monotonic()
+        self._flushed_at = time.monotonic()  # (a failing disk is retried every FLUSH_S)
+        if self._good == 0:
+            self._header(self._n_betas)
+        self._append(np.array(self._buf, dtype=self._dtype).tobytes())
+        self._buf.clear()
+
+    def _release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # (the lock goes with it)
+            self._fd = None
 
     def close(self) -> None:
         """Write the npz (from the journal) and remove the journal. A take with no frame
-        writes an empty npz. On a write error the journal stays (nothing is lost) and
-        RecordingError names both files."""
-        if self._f is None:
-            _write_npz(self.path, np.zeros(0, dtype=_record_dtype(self._n_betas)), self.fps, self.gender,
-                       self._n_betas)  # fmt: skip
+        writes an empty npz. On a write error the journal stays (what reached it is not
+        lost) and RecordingError names both files and any frames that never reached it."""
+        if self._fd is None:
             return
         try:
             self.flush()
-            _head, rec = read_journal(self.journal)
+        except RecordingError as e:
+            unsaved = len(self._buf)
+            self._release()
+            raise RecordingError(f"{e}: {unsaved} frames could not be written; the rest of the take "
+                                 f"is in {self.journal} (mocapd recover)") from e  # fmt: skip
+        try:
+            if self._good == 0:
+                rec = np.zeros(0, dtype=_record_dtype(self._n_betas))
+            else:
+                _head, rec = read_journal(self.journal)
             _write_npz(self.path, rec, self.fps, self.gender, self._n_betas)
-        except (OSError, RecordingError) as e:
-            self._f.close()
-            self._f = None
+        except RecordingError as e:
+            self._release()
             raise RecordingError(f"{e}; the take is kept in {self.journal} (mocapd recover)") from e
         self.journal.unlink(missing_ok=True)
-        self._f.close()  # (the lock goes with it)
-        self._f = None
+        self._release()
 
 
 class AmassSink(EventSink):
@@ -249,22 +354,25 @@ class AmassSink(EventSink):
         self.path = path
         self.fps, self.gender = cfg.fps, cfg.gender
         self.writer: AmassWriter | None = None
-        self._last = (0, 0)  # (frames, skipped) of the last closed take
+        self._last = (0, 0, 0)  # (frames, skipped, lost) of the last closed take
 
     def _open(self) -> None:
         recover_leftovers(self.base)
-        # never over an earlier take, nor a journal that is still being written
-        self.path = take_path(self.base, reserve=JOURNAL_SUFFIX)
-        self.writer = AmassWriter(self.path, self.fps, self.gender)
+        self.writer = AmassWriter(self.base, self.fps, self.gender)
+        self.path = self.writer.path
 
     def _handle(self, pose) -> None:
         self.writer.write(pose)
 
+    def _idle(self) -> None:
+        if self.writer is not None:
+            self.writer.flush_if_due()
+
     def _close(self) -> None:
         if self.writer is None:
             return
-        w, self.writer = self.writer, None
-        self._last = (w.frames, w.skipped)
+        w, self.writer = self.writer, None  # (a failed close is not retried: its journal stays)
+        self._last = (w.frames, w.skipped, w.lost)
         if self.path.exists():  # taken while this take ran (another program): beside it
             self.path = w.path = take_path(self.path, reserve=JOURNAL_SUFFIX, self_reserved=w.journal)
         w.close()
@@ -272,5 +380,6 @@ class AmassSink(EventSink):
 
     def stats(self) -> dict:
         w = self.writer
-        frames, skipped = (w.frames, w.skipped) if w else self._last
-        return {**super().stats(), "frames": frames, "skipped_nonfinite": skipped, "path": str(self.path)}
+        frames, skipped, lost = (w.frames, w.skipped, w.lost) if w else self._last
+        return {**super().stats(), "frames": frames, "skipped_nonfinite": skipped, "lost": lost,
+                "path": str(self.path)}  # fmt: skip

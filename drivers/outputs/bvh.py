@@ -204,6 +204,12 @@ class BvhSink(EventSink):
             self.writer.flush()
             self._since_flush = 0
 
+    def _idle(self) -> None:
+        # no pose for a while (the camera stopped, nobody in view): what came is on disk
+        if self.writer is not None and self._since_flush:
+            self.writer.flush()
+            self._since_flush = 0
+
     def _close(self) -> None:
         if self.writer is not None:
             self.writer.close()
