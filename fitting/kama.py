@@ -47,7 +47,6 @@ from mocapd.fitting.kinematics import (
     ShapeState,
     _cp1,
     _cp2,
-    _exp_jr_kernel,
     _fk_pos,
     exp_and_right_jacobian,
 )
@@ -143,54 +142,75 @@ _STAGES: tuple[tuple[int, ...], ...] = (
 )
 
 
-# A global bool that numba types as ``bool`` (a literal False argument would compile the
-# callee a second time, for the literal; the evaluation kernels pass a bool variable)
-_NO = np.bool_(False)
-
 # --- building blocks -----------------------------------------------------------
+# The fused kernel's helpers write into caller-provided outputs: allocation-free, as its
+# per-frame cost was mostly its ~290 small temporaries (numba heap allocations).
 @njit
-def _mm3(A, B):
-    """3x3 @ 3x3 in plain loops (numba's ``@`` calls BLAS: ~1 us per tiny product)."""
-    C = np.empty((3, 3))
+def _mm3(A, B, out):
+    """out = A @ B for 3x3 in plain loops (numba's ``@`` calls BLAS: ~1 us per tiny product);
+    out must not alias A or B."""
     for r in range(3):
         for c in range(3):
-            C[r, c] = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
-    return C
+            out[r, c] = A[r, 0] * B[0, c] + A[r, 1] * B[1, c] + A[r, 2] * B[2, c]
 
 
 @njit
-def _mtm3(A, B):
-    """A^T @ B for 3x3."""
-    C = np.empty((3, 3))
+def _mtm3(A, B, out):
+    """out = A^T @ B for 3x3 (out must not alias A or B)."""
     for r in range(3):
         for c in range(3):
-            C[r, c] = A[0, r] * B[0, c] + A[1, r] * B[1, c] + A[2, r] * B[2, c]
-    return C
+            out[r, c] = A[0, r] * B[0, c] + A[1, r] * B[1, c] + A[2, r] * B[2, c]
 
 
 @njit
-def _mv3(A, v):
-    return np.array([A[0, 0] * v[0] + A[0, 1] * v[1] + A[0, 2] * v[2],
-                     A[1, 0] * v[0] + A[1, 1] * v[1] + A[1, 2] * v[2],
-                     A[2, 0] * v[0] + A[2, 1] * v[1] + A[2, 2] * v[2]])  # fmt: skip
+def _mtv3(A, v, out):
+    """out = A^T @ v for 3x3, (3,) (out must not alias v)."""
+    for c in range(3):
+        out[c] = A[0, c] * v[0] + A[1, c] * v[1] + A[2, c] * v[2]
 
 
 @njit
-def _mtv3(A, v):
-    return np.array([A[0, 0] * v[0] + A[1, 0] * v[1] + A[2, 0] * v[2],
-                     A[0, 1] * v[0] + A[1, 1] * v[1] + A[2, 1] * v[2],
-                     A[0, 2] * v[0] + A[1, 2] * v[1] + A[2, 2] * v[2]])  # fmt: skip
-
-
-@njit
-def _wsum(w, P):
-    """w (n,) @ P (n, 3) in loops."""
-    out = np.zeros(3)
+def _wsum(w, P, out):
+    """out = w (n,) @ P (n, 3) in loops."""
+    for c in range(3):
+        out[c] = 0.0
     for i in range(w.shape[0]):
         if w[i] != 0.0:
             for c in range(3):
                 out[c] += w[i] * P[i, c]
-    return out
+
+
+@njit
+def _eye3(out):
+    """out = I (3x3)."""
+    for r in range(3):
+        for c in range(3):
+            out[r, c] = 1.0 if r == c else 0.0
+
+
+@njit
+def _exp3(x, y, z, out):
+    """out = exp([x, y, z]x): :func:`~mocapd.fitting.kinematics._exp_jr_kernel`'s rotation
+    (the same operations, so the same numbers) for one rotation vector, without that batched
+    kernel's output arrays."""
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-8:  # t < 1e-4: Taylor
+        h = 0.5 - t2 / 48.0
+        ch = 1.0 - t2 / 8.0
+    else:
+        t = np.sqrt(t2)
+        sh = np.sin(0.5 * t)
+        ch = np.cos(0.5 * t)
+        h = sh / t
+    a = 2.0 * h * ch
+    b = 2.0 * h * h
+    K = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
+    v = (x, y, z)
+    for r in range(3):
+        for s in range(3):
+            k2 = v[r] * v[s] - (t2 if r == s else 0.0)
+            e = 1.0 if r == s else 0.0
+            out[r, s] = e + a * K[r][s] + b * k2
 
 
 @njit
@@ -202,8 +222,8 @@ def _det3(A):
 
 @njit
 def _order3_desc(S):
-    """np.argsort(-S) of three values (stable), without numba's quicksort (seconds of compile)."""
-    o = np.empty(3, dtype=np.int64)
+    """np.argsort(-S) of three values (stable), as a tuple, without numba's quicksort (seconds
+    of compile)."""
     i0, i1, i2 = 0, 1, 2
     if S[i1] > S[i0]:
         i0, i1 = i1, i0
@@ -211,32 +231,37 @@ def _order3_desc(S):
         i1, i2 = i2, i1
         if S[i1] > S[i0]:
             i0, i1 = i1, i0
-    o[0], o[1], o[2] = i0, i1, i2
-    return o
+    return i0, i1, i2
 
 
 @njit
-def _kabsch3(a, b, w):
-    """Weighted Kabsch of one point set (N, 3), (N, 3), (N,) for the fused KAMA:
-    -> (R, rank). The 3x3 cross-covariance's SVD by one-sided (Hestenes) Jacobi in plain
-    loops instead of LAPACK (whose call costs ~3 us): singular values to ~1e-16 of the largest,
-    so the rank test (> 1e-9 of the largest) is the same; R = V diag(1, 1, d) U^T as in
-    :func:`_kabsch_kernel` (U's third column u0 x u1). R is only meaningful for rank >= 2
-    (identity otherwise)."""
+def _kabsch3_into(a, b, w, R, W):
+    """Weighted Kabsch of one point set (N, 3), (N, 3), (N,) for the fused KAMA: R (3, 3)
+    written, -> rank; W (4, 3, 3) work space. The 3x3 cross-covariance's SVD by one-sided
+    (Hestenes) Jacobi in plain loops instead of LAPACK (whose call costs ~3 us): singular
+    values to ~1e-16 of the largest, so the rank test (> 1e-9 of the largest) is the same;
+    R = V diag(1, 1, d) U^T as in :func:`_kabsch_kernel` (U's third column u0 x u1). R is only
+    meaningful for rank >= 2 (identity otherwise)."""
     N = w.shape[0]
     ws = 0.0
     for i in range(N):
         ws += w[i]
     if not ws > 0:
-        return np.eye(3), 0
-    ca = np.zeros(3)
-    cb = np.zeros(3)
+        _eye3(R)
+        return 0
+    ca0 = ca1 = ca2 = cb0 = cb1 = cb2 = 0.0
     for i in range(N):
         wn = w[i] / ws
-        for c in range(3):
-            ca[c] += wn * a[i, c]
-            cb[c] += wn * b[i, c]
-    A = np.zeros((3, 3))  # H = sum w (a - ca)(b - cb)^T; its columns are orthogonalised
+        ca0 += wn * a[i, 0]
+        cb0 += wn * b[i, 0]
+        ca1 += wn * a[i, 1]
+        cb1 += wn * b[i, 1]
+        ca2 += wn * a[i, 2]
+        cb2 += wn * b[i, 2]
+    ca = (ca0, ca1, ca2)
+    cb = (cb0, cb1, cb2)
+    A, V, U, Vs = W[0], W[1], W[2], W[3]
+    A.fill(0.0)  # H = sum w (a - ca)(b - cb)^T; its columns are orthogonalised
     for i in range(N):
         wn = w[i] / ws
         if wn == 0.0:
@@ -245,7 +270,7 @@ def _kabsch3(a, b, w):
             ar = wn * (a[i, r] - ca[r])
             for c in range(3):
                 A[r, c] += ar * (b[i, c] - cb[c])
-    V = np.eye(3)
+    _eye3(V)
     for _sweep in range(12):
         rot = False
         for p in range(2):
@@ -269,9 +294,9 @@ def _kabsch3(a, b, w):
                     V[r, q] = sn * x + cs * y
         if not rot:
             break
-    S = np.empty(3)
-    for c in range(3):
-        S[c] = np.sqrt(A[0, c] ** 2 + A[1, c] ** 2 + A[2, c] ** 2)
+    S = (np.sqrt(A[0, 0] ** 2 + A[1, 0] ** 2 + A[2, 0] ** 2),
+         np.sqrt(A[0, 1] ** 2 + A[1, 1] ** 2 + A[2, 1] ** 2),
+         np.sqrt(A[0, 2] ** 2 + A[1, 2] ** 2 + A[2, 2] ** 2))  # fmt: skip
     o = _order3_desc(S)
     s0 = S[o[0]]
     rank = 0
@@ -279,12 +304,11 @@ def _kabsch3(a, b, w):
         thr = 1e-9 * s0
         rank = int(S[0] > thr) + int(S[1] > thr) + int(S[2] > thr)
     if rank < 2:
-        return np.eye(3), rank
+        _eye3(R)
+        return rank
     # H V = A (orthogonal columns): H = U S V^T with U = A's columns normalised (the third
     # u0 x u1: a proper rotation), V the accumulated rotations; R = V diag(1, 1, d) U^T with
     # d = det(V) det(U) (= the reference's sign(det(V U^T)))
-    U = np.empty((3, 3))
-    Vs = np.empty((3, 3))
     for k in range(3):
         c = o[k]
         for r in range(3):
@@ -295,10 +319,18 @@ def _kabsch3(a, b, w):
     U[1, 2] = U[2, 0] * U[0, 1] - U[0, 0] * U[2, 1]
     U[2, 2] = U[0, 0] * U[1, 1] - U[1, 0] * U[0, 1]
     d = 1.0 if _det3(U) * _det3(Vs) > 0 else -1.0
-    R = np.empty((3, 3))
     for r in range(3):
         for c2 in range(3):
             R[r, c2] = Vs[r, 0] * U[c2, 0] + Vs[r, 1] * U[c2, 1] + d * Vs[r, 2] * U[c2, 2]
+    return rank
+
+
+@njit
+def _kabsch3(a, b, w):
+    """:func:`_kabsch3_into` with its own output and work space: -> (R, rank) (a single
+    call, as in the tests)."""
+    R = np.empty((3, 3))
+    rank = _kabsch3_into(a, b, w, R, np.empty((4, 3, 3)))
     return R, rank
 
 
@@ -354,12 +386,13 @@ def _kabsch_kernel(a, b, w):
         U, S, Vt = np.linalg.svd(H)
         V = Vt.T.copy()
         Ut = U.T.copy()
-        d = np.sign(_det3(_mm3(V, Ut)))
+        _mm3(V, Ut, R[m])
+        d = np.sign(_det3(R[m]))
         if d == 0:
             d = 1.0
         for r in range(3):
             V[r, 2] *= d
-        R[m] = _mm3(V, Ut)
+        _mm3(V, Ut, R[m])
         s0 = S[0]
         if s0 > 1e-18:
             thr = 1e-9 * max(s0, 1e-300)
@@ -396,35 +429,42 @@ def _swing_kernel(a, b):
     aa = np.empty((n, 3))
     bad = np.zeros(n, dtype=np.bool_)
     for i in range(n):
-        na = np.sqrt(a[i, 0] ** 2 + a[i, 1] ** 2 + a[i, 2] ** 2)
-        nb = np.sqrt(b[i, 0] ** 2 + b[i, 1] ** 2 + b[i, 2] ** 2)
-        ia = 1.0 / na if na > 0 else 1.0
-        ib = 1.0 / nb if nb > 0 else 1.0
-        a0, a1, a2 = a[i, 0] * ia, a[i, 1] * ia, a[i, 2] * ia
-        b0, b1, b2 = b[i, 0] * ib, b[i, 1] * ib, b[i, 2] * ib
-        v0 = a1 * b2 - a2 * b1
-        v1 = a2 * b0 - a0 * b2
-        v2 = a0 * b1 - a1 * b0
-        c = a0 * b0 + a1 * b1 + a2 * b2
-        bd = (c < -1.0 + 1e-9) or (na <= 0) or (nb <= 0)
-        bad[i] = bd
-        k = 1.0 if bd else 1.0 / (1.0 + c)
-        v = (v0, v1, v2)
-        for r in range(3):
-            for q in range(3):
-                R[i, r, q] = k * v[r] * v[q] + (c if r == q else 0.0)
-        R[i, 0, 1] -= v2
-        R[i, 0, 2] += v1
-        R[i, 1, 0] += v2
-        R[i, 1, 2] -= v0
-        R[i, 2, 0] -= v1
-        R[i, 2, 1] += v0
-        sn = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-        ang = np.arctan2(sn, c)
-        # aa = angle * v / |v|; for small s, angle/s -> 1 (+ s^2/6)
-        f = ang / sn if sn > 1e-8 else 1.0 + sn * sn / 6.0
-        aa[i, 0], aa[i, 1], aa[i, 2] = v0 * f, v1 * f, v2 * f
+        bad[i] = _swing3(a[i], b[i], R[i], aa[i])
     return R, aa, bad
+
+
+@njit
+def _swing3(a, b, R, aa):
+    """swing_between's closed form for one pair of vectors (3,) into R (3, 3), aa (3,)
+    -> bad (antiparallel or zero: R, aa are to be replaced by the fallback)."""
+    na = np.sqrt(a[0] ** 2 + a[1] ** 2 + a[2] ** 2)
+    nb = np.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+    ia = 1.0 / na if na > 0 else 1.0
+    ib = 1.0 / nb if nb > 0 else 1.0
+    a0, a1, a2 = a[0] * ia, a[1] * ia, a[2] * ia
+    b0, b1, b2 = b[0] * ib, b[1] * ib, b[2] * ib
+    v0 = a1 * b2 - a2 * b1
+    v1 = a2 * b0 - a0 * b2
+    v2 = a0 * b1 - a1 * b0
+    c = a0 * b0 + a1 * b1 + a2 * b2
+    bd = (c < -1.0 + 1e-9) or (na <= 0) or (nb <= 0)
+    k = 1.0 if bd else 1.0 / (1.0 + c)
+    v = (v0, v1, v2)
+    for r in range(3):
+        for q in range(3):
+            R[r, q] = k * v[r] * v[q] + (c if r == q else 0.0)
+    R[0, 1] -= v2
+    R[0, 2] += v1
+    R[1, 0] += v2
+    R[1, 2] -= v0
+    R[2, 0] -= v1
+    R[2, 1] += v0
+    sn = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    ang = np.arctan2(sn, c)
+    # aa = angle * v / |v|; for small s, angle/s -> 1 (+ s^2/6)
+    f = ang / sn if sn > 1e-8 else 1.0 + sn * sn / 6.0
+    aa[0], aa[1], aa[2] = v0 * f, v1 * f, v2 * f
+    return bd
 
 
 def procrustes_scale_trans(
@@ -634,15 +674,13 @@ class Kama:
 
     def __call__(self, kp3d, conf, betas=None, min_conf: float = 0.0) -> KamaResult:
         """KAMA on keypoints (26, 3) with confidences (26,): one compiled call
-        (:func:`_kama_kernel`, the same rules as :meth:`call_reference`)."""
-        san, kern = _sanitize_kernel, _kama_kernel
-        if self._numpy:
-            san, kern = python_twin(san), python_twin(kern)
-        X, c = san(carray(np.reshape(kp3d, (N_KP, 3))), carray(np.reshape(conf, (N_KP,))),
-                   float(min_conf))  # fmt: skip
+        (:func:`_kama_kernel`, sanitising included; the same rules as
+        :meth:`call_reference`)."""
+        kern = python_twin(_kama_kernel) if self._numpy else _kama_kernel
         sh, Xbar = self._shape(betas)
-        aa, s, t, kp, det = kern(X, c, Xbar, sh.o, sh.q, self._fk_tabs, *self._ktabs,
-                                 self.hinge_twist)  # fmt: skip
+        aa, s, t, kp, det = kern(carray(np.reshape(kp3d, (N_KP, 3))),
+                                 carray(np.reshape(conf, (N_KP,))), float(min_conf), Xbar, sh.o,
+                                 sh.q, self._fk_tabs, *self._ktabs, self.hinge_twist)  # fmt: skip
         return KamaResult(aa, float(s), t, kp, det)
 
     def call_reference(self, kp3d, conf, betas=None, min_conf: float = 0.0) -> KamaResult:
@@ -721,47 +759,59 @@ class Kama:
         return KamaResult(aa, s, t, s * kp + t, det)
 
 
-_I1 = np.array([1, 2, 0])
-_I2 = np.array([2, 0, 1])
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise cross product of (n, 3) arrays (np.cross is ~5x slower for small n)."""
-    return a[:, _I1] * b[:, _I2] - a[:, _I2] * b[:, _I1]
-
-
-def _wrap(x):
-    return (x + np.pi) % (2 * np.pi) - np.pi
-
-
-def _hinge_twist_angle(u, h, d, r):
-    """Twist tau about the unit bone u (n, 3) after which the child's observed unit bone d
+@njit
+def _hinge_tau(u, h, d, r):
+    """Twist tau about the unit bone u (3,) after which the child's observed unit bone d
     is reachable from its rest bone r by a rotation about the hinge axis h alone:
     ``h . R_u(-tau) d = h . r``, i.e. ``A cos tau + B sin tau = D`` (the smaller |tau|
     of the two solutions; 0 when the rest pose already satisfies it)."""
-    return _hinge_kernel(*(carray(v).reshape(-1, 3) for v in (u, h, d, r)))
+    hu = h[0] * u[0] + h[1] * u[1] + h[2] * u[2]
+    ud = u[0] * d[0] + u[1] * d[1] + u[2] * d[2]
+    A = h[0] * d[0] + h[1] * d[1] + h[2] * d[2] - hu * ud
+    c0 = u[1] * d[2] - u[2] * d[1]
+    c1 = u[2] * d[0] - u[0] * d[2]
+    c2 = u[0] * d[1] - u[1] * d[0]
+    B = -(h[0] * c0 + h[1] * c1 + h[2] * c2)
+    D = h[0] * r[0] + h[1] * r[1] + h[2] * r[2] - hu * ud
+    rho = np.sqrt(A * A + B * B)
+    phi0 = np.arctan2(B, A)
+    dl = np.arccos(min(max(D / max(rho, 1e-12), -1.0), 1.0))
+    t1 = (phi0 + dl + np.pi) % (2 * np.pi) - np.pi
+    t2 = (phi0 - dl + np.pi) % (2 * np.pi) - np.pi
+    return t1 if abs(t1) <= abs(t2) else t2
 
 
 @njit
-def _hinge_kernel(u, h, d, r):
-    n = u.shape[0]
-    out = np.empty(n)
-    for i in range(n):
-        hu = h[i, 0] * u[i, 0] + h[i, 1] * u[i, 1] + h[i, 2] * u[i, 2]
-        ud = u[i, 0] * d[i, 0] + u[i, 1] * d[i, 1] + u[i, 2] * d[i, 2]
-        A = h[i, 0] * d[i, 0] + h[i, 1] * d[i, 1] + h[i, 2] * d[i, 2] - hu * ud
-        c0 = u[i, 1] * d[i, 2] - u[i, 2] * d[i, 1]
-        c1 = u[i, 2] * d[i, 0] - u[i, 0] * d[i, 2]
-        c2 = u[i, 0] * d[i, 1] - u[i, 1] * d[i, 0]
-        B = -(h[i, 0] * c0 + h[i, 1] * c1 + h[i, 2] * c2)
-        D = h[i, 0] * r[i, 0] + h[i, 1] * r[i, 1] + h[i, 2] * r[i, 2] - hu * ud
-        rho = np.sqrt(A * A + B * B)
-        phi0 = np.arctan2(B, A)
-        dl = np.arccos(min(max(D / max(rho, 1e-12), -1.0), 1.0))
-        t1 = (phi0 + dl + np.pi) % (2 * np.pi) - np.pi
-        t2 = (phi0 - dl + np.pi) % (2 * np.pi) - np.pi
-        out[i] = t1 if abs(t1) <= abs(t2) else t2
-    return out
+def _hinge_prep(dr, Gp, L, d2, r, s_lo, s_hi, T):
+    """The hinge geometry of one joint (rest bone dr, parent rotation Gp, swing L, observed
+    and rest child bones d2, r; all unnormalised) into T (3, 3): T[0] the unit rest bone u,
+    T[1] the observed child bone in the swing-only frame (Gp L)^T d2 (unit), T[2] the unit
+    rest child bone. -> the hinge twist's blend weight w from the bend's sine u x T[1]."""
+    nu = np.sqrt(dr[0] ** 2 + dr[1] ** 2 + dr[2] ** 2)
+    nd = max(np.sqrt(d2[0] ** 2 + d2[1] ** 2 + d2[2] ** 2), 1e-18)
+    nr = max(np.sqrt(r[0] ** 2 + r[1] ** 2 + r[2] ** 2), 1e-18)
+    for c in range(3):
+        T[0, c] = dr[c] / nu
+        T[2, c] = r[c] / nr
+    for c in range(3):  # g = (Gp L)[:, c]
+        g0 = Gp[0, 0] * L[0, c] + Gp[0, 1] * L[1, c] + Gp[0, 2] * L[2, c]
+        g1 = Gp[1, 0] * L[0, c] + Gp[1, 1] * L[1, c] + Gp[1, 2] * L[2, c]
+        g2 = Gp[2, 0] * L[0, c] + Gp[2, 1] * L[1, c] + Gp[2, 2] * L[2, c]
+        T[1, c] = (g0 * d2[0] + g1 * d2[1] + g2 * d2[2]) / nd
+    c0 = T[0, 1] * T[1, 2] - T[0, 2] * T[1, 1]
+    c1 = T[0, 2] * T[1, 0] - T[0, 0] * T[1, 2]
+    c2 = T[0, 0] * T[1, 1] - T[0, 1] * T[1, 0]
+    sinb = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+    return min(max((sinb - s_lo) / (s_hi - s_lo), 0.0), 1.0)
+
+
+@njit
+def _hinge_turn(T, h, w, L, E, Lt):
+    """Lt = L exp(tau u): the swing L turned about its rest bone u = T[0] by the hinge twist
+    (:func:`_hinge_tau` on :func:`_hinge_prep`'s T, hinge axis h) blended by w; E (3, 3) work."""
+    tau = _hinge_tau(T[0], h, T[1], T[2]) * w
+    _exp3(T[0, 0] * tau, T[0, 1] * tau, T[0, 2] * tau, E)
+    _mm3(L, E, Lt)
 
 
 @njit
@@ -769,35 +819,21 @@ def _hinge_apply(dr, Gp, L, d2, r, h, s_lo, s_hi):
     """_hinge's math for its rows: -> (L @ exp(tau u), its rotation vectors, near pi (n,),
     any w > 0)."""
     n = dr.shape[0]
-    u = np.empty((n, 3))
-    d = np.empty((n, 3))
-    rr = np.empty((n, 3))
+    T = np.empty((n, 3, 3))
     w = np.empty(n)
     on = False
     for i in range(n):
-        nu = np.sqrt(dr[i, 0] ** 2 + dr[i, 1] ** 2 + dr[i, 2] ** 2)
-        nd = max(np.sqrt(d2[i, 0] ** 2 + d2[i, 1] ** 2 + d2[i, 2] ** 2), 1e-18)
-        nr = max(np.sqrt(r[i, 0] ** 2 + r[i, 1] ** 2 + r[i, 2] ** 2), 1e-18)
-        Gsw = _mm3(Gp[i], L[i])
-        for c in range(3):
-            u[i, c] = dr[i, c] / nu
-            rr[i, c] = r[i, c] / nr
-        for c in range(3):  # observed child bone in the swing-only frame: Gsw^T d2
-            d[i, c] = (Gsw[0, c] * d2[i, 0] + Gsw[1, c] * d2[i, 1] + Gsw[2, c] * d2[i, 2]) / nd
-        c0 = u[i, 1] * d[i, 2] - u[i, 2] * d[i, 1]
-        c1 = u[i, 2] * d[i, 0] - u[i, 0] * d[i, 2]
-        c2 = u[i, 0] * d[i, 1] - u[i, 1] * d[i, 0]
-        sinb = np.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-        w[i] = min(max((sinb - s_lo) / (s_hi - s_lo), 0.0), 1.0)
+        w[i] = _hinge_prep(dr[i], Gp[i], L[i], d2[i], r[i], s_lo, s_hi, T[i])
         on = on or w[i] > 0
     if not on:
         return L, np.zeros((n, 3)), np.zeros(n, dtype=np.bool_), False
-    tau = _hinge_kernel(u, h, d, rr) * w
-    E = _exp_jr_kernel(u * tau.reshape(n, 1), _NO)[0]
     Lt = np.empty((n, 3, 3))
+    E = np.empty((3, 3))
+    out = np.empty((n, 3))
+    near = np.empty(n, dtype=np.bool_)
     for i in range(n):
-        _cp2(Lt[i], _mm3(L[i], E[i]))
-    out, near = _log_kernel(Lt)
+        _hinge_turn(T[i], h[i], w[i], L[i], E, Lt[i])
+        near[i] = _log_fast(Lt[i], out[i])
     return Lt, out, near, True
 
 
@@ -822,16 +858,23 @@ def _log_kernel(R):
     out = np.empty((n, 3))
     near = np.zeros(n, dtype=np.bool_)
     for i in range(n):
-        v0 = 0.5 * (R[i, 2, 1] - R[i, 1, 2])
-        v1 = 0.5 * (R[i, 0, 2] - R[i, 2, 0])
-        v2 = 0.5 * (R[i, 1, 0] - R[i, 0, 1])
-        sn = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-        cs = 0.5 * (R[i, 0, 0] + R[i, 1, 1] + R[i, 2, 2] - 1.0)
-        ang = np.arctan2(sn, cs)
-        f = ang / sn if sn > 1e-8 else 1.0 + ang * ang / 6.0
-        out[i, 0], out[i, 1], out[i, 2] = v0 * f, v1 * f, v2 * f
-        near[i] = ang > np.pi - 1e-3
+        near[i] = _log_fast(R[i], out[i])
     return out, near
+
+
+@njit
+def _log_fast(R, out):
+    """log_rotmat's fast path for one matrix into out (3,) -> whether within 1e-3 of pi
+    (where out is not to be used)."""
+    v0 = 0.5 * (R[2, 1] - R[1, 2])
+    v1 = 0.5 * (R[0, 2] - R[2, 0])
+    v2 = 0.5 * (R[1, 0] - R[0, 1])
+    sn = np.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    cs = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    ang = np.arctan2(sn, cs)
+    f = ang / sn if sn > 1e-8 else 1.0 + ang * ang / 6.0
+    out[0], out[1], out[2] = v0 * f, v1 * f, v2 * f
+    return ang > np.pi - 1e-3
 
 
 _CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -853,113 +896,128 @@ def kama(body, kp3d, conf, betas=None) -> tuple[np.ndarray, float, np.ndarray]:
 
 # --- fused KAMA (one compiled call per frame) ------------------------------------
 @njit
-def _swing_one(a, b):
-    """swing_between for one pair of vectors, fallback included: -> (R (3, 3), aa (3,))."""
-    R, aa, bad = _swing_kernel(a.reshape(1, 3), b.reshape(1, 3))
-    if bad[0]:
-        na = np.sqrt(a[0] ** 2 + a[1] ** 2 + a[2] ** 2)
-        nb = np.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
-        v = np.zeros(3)
-        if na >= 1e-300 and nb >= 1e-300:
-            au = a / na
-            bu = b / nb
-            cr = np.array([au[1] * bu[2] - au[2] * bu[1], au[2] * bu[0] - au[0] * bu[2],
-                           au[0] * bu[1] - au[1] * bu[0]])  # fmt: skip
-            s = np.sqrt(cr[0] ** 2 + cr[1] ** 2 + cr[2] ** 2)
-            d = au[0] * bu[0] + au[1] * bu[1] + au[2] * bu[2]
-            ang = np.arctan2(s, d)
-            if s < 1e-12 and d < 0:  # antiparallel: pi about an axis perpendicular to a
-                hx = 1.0 if abs(au[0]) < 0.9 else 0.0
-                hy = 1.0 - hx
-                p = np.array([-au[2] * hy, au[2] * hx, au[0] * hy - au[1] * hx])
-                pn = max(np.sqrt(p[0] ** 2 + p[1] ** 2 + p[2] ** 2), 1e-300)
-                v = p * (np.pi / pn)
-            elif s >= 1e-300:
-                v = cr * (ang / s)
-        _cp1(aa[0], v)
-        _cp2(R[0], _exp_jr_kernel(v.reshape(1, 3), _NO)[0][0])
-    return R[0], aa[0]
+def _swing_into(a, b, R, aa):
+    """swing_between for one pair of vectors (3,), fallback included, into R (3, 3), aa (3,)."""
+    if not _swing3(a, b, R, aa):
+        return
+    na = np.sqrt(a[0] ** 2 + a[1] ** 2 + a[2] ** 2)
+    nb = np.sqrt(b[0] ** 2 + b[1] ** 2 + b[2] ** 2)
+    v0 = v1 = v2 = 0.0
+    if na >= 1e-300 and nb >= 1e-300:
+        au0, au1, au2 = a[0] / na, a[1] / na, a[2] / na
+        bu0, bu1, bu2 = b[0] / nb, b[1] / nb, b[2] / nb
+        cr0 = au1 * bu2 - au2 * bu1
+        cr1 = au2 * bu0 - au0 * bu2
+        cr2 = au0 * bu1 - au1 * bu0
+        s = np.sqrt(cr0**2 + cr1**2 + cr2**2)
+        d = au0 * bu0 + au1 * bu1 + au2 * bu2
+        ang = np.arctan2(s, d)
+        if s < 1e-12 and d < 0:  # antiparallel: pi about an axis perpendicular to a
+            hx = 1.0 if abs(au0) < 0.9 else 0.0
+            hy = 1.0 - hx
+            p0, p1, p2 = -au2 * hy, au2 * hx, au0 * hy - au1 * hx
+            f = np.pi / max(np.sqrt(p0**2 + p1**2 + p2**2), 1e-300)
+            v0, v1, v2 = p0 * f, p1 * f, p2 * f
+        elif s >= 1e-300:
+            f = ang / s
+            v0, v1, v2 = cr0 * f, cr1 * f, cr2 * f
+    aa[0], aa[1], aa[2] = v0, v1, v2
+    _exp3(v0, v1, v2, R)
 
 
 @njit
-def _log_one(R):
-    """log_rotmat for one matrix, the near-pi case included (axis from the largest diagonal
-    of (R + I) / 2, signs from the symmetric part)."""
-    out, near = _log_kernel(R.reshape(1, 3, 3))
-    if not near[0]:
-        return out[0]
+def _log_into(R, out):
+    """log_rotmat for one matrix into out (3,), the near-pi case included (axis from the
+    largest diagonal of (R + I) / 2, signs from the symmetric part)."""
+    if not _log_fast(R, out):
+        return
     cs = min(max(0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0), -1.0), 1.0)
     sv = 0.5 * np.sqrt(
         (R[2, 1] - R[1, 2]) ** 2 + (R[0, 2] - R[2, 0]) ** 2 + (R[1, 0] - R[0, 1]) ** 2
     )
     ang = np.arctan2(sv, cs)
-    B = np.empty((3, 3))
-    for r in range(3):
-        for c in range(3):
-            B[r, c] = 0.5 * (R[r, c] + R[c, r])
-    # (R + R^T)/2 = cos I + (1 - cos) n n^T
+    # B = (R + R^T)/2 = cos I + (1 - cos) n n^T
     k = 0
     for i in range(1, 3):
         if R[i, i] > R[k, k]:
             k = i
-    n = np.empty(3)
     den = 1.0 - cs
-    nk = np.sqrt(max((B[k, k] - cs) / den, 0.0))
+    nk = np.sqrt(max((0.5 * (R[k, k] + R[k, k]) - cs) / den, 0.0))
     for i in range(3):
-        n[i] = nk if i == k else (B[k, i] / den) / nk
-    nn = np.sqrt(n[0] ** 2 + n[1] ** 2 + n[2] ** 2)
+        out[i] = nk if i == k else (0.5 * (R[k, i] + R[i, k]) / den) / nk
+    nn = np.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2)
     v0 = R[2, 1] - R[1, 2]
     v1 = R[0, 2] - R[2, 0]
     v2 = R[1, 0] - R[0, 1]
-    if n[0] * v0 + n[1] * v1 + n[2] * v2 < 0:
+    if out[0] * v0 + out[1] * v1 + out[2] * v2 < 0:
         nn = -nn
-    return n * (ang / nn)
+    f = ang / nn
+    for i in range(3):
+        out[i] *= f
 
 
 @njit
-def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_joint, oc_stage,
-                 alt_ptr, alt_pts, alt_diff, hinge, hinge_axis, stage_kab, split, s_lo, s_hi,
-                 use_hinge):  # fmt: skip
-    """Kama.__call__ (the reference) in one compiled call, on sanitised X, c (26,) and the rest
-    keypoints Xbar of the shape; o, q the shape's bone / pair offsets; fk the forward
-    kinematics tables (parents, order, j_idx, kp_idx, c, p_pose, dO, dq). Tables: Kabsch rows
-    (joint, keypoints, weights), their FILL keypoints (-1 padded), one-child joints with their
-    stage and alternatives (keypoints for the presence test, -1 padded; averaging weights
+def _log_one(R):
+    """:func:`_log_into` with its own output: -> (3,) (a single call, as in the tests)."""
+    out = np.empty(3)
+    _log_into(R, out)
+    return out
+
+
+@njit
+def _kama_kernel(x, conf, min_conf, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx,
+                 oc_joint, oc_stage, alt_ptr, alt_pts, alt_diff, hinge, hinge_axis, stage_kab,
+                 split, s_lo, s_hi, use_hinge):  # fmt: skip
+    """Kama.__call__ (the reference) in one compiled call, on keypoints x (26, 3) with
+    confidences conf (26,) (sanitised here, :func:`_sanitize_kernel`) and the rest keypoints
+    Xbar of the shape; o, q the shape's bone / pair offsets; fk the forward kinematics tables
+    (parents, order, j_idx, kp_idx, c, p_pose, dO, dq). Tables: Kabsch rows (joint,
+    keypoints, weights), their FILL keypoints (-1 padded), one-child joints with their stage
+    and alternatives (keypoints for the presence test, -1 padded; averaging weights
     alt_diff), hinge (mid, end keypoint, -1 = none) and axis per one-child joint, the Kabsch
     joint of each stage (-1 = none) after the root. -> (aa, s, t, kp model, determined)."""
+    X, c = _sanitize_kernel(x, conf, min_conf)
     parents, order, j_idx, kp_idx, cpair, p_pose, dO, dq = fk
+    # work arrays, allocated once per call (per-step temporaries were most of the kernel's
+    # cost): 3x3 ones (the Kabsch's four, then one per name) and 3-vectors
+    W = np.empty((10, 3, 3))
+    KW = W[0:4]
+    M, Ls, L, E, Lt, T = W[4:]
+    ba, bb, bv, mu, mub, e, rel, d_obs, d_rest, t_loc, d2, r2, mu_m, mu_o = np.empty((14, 3))
     nk = kab_joint.shape[0]
     Rk = np.empty((nk, 3, 3))
     okk = np.zeros(nk, dtype=np.bool_)
     P = kab_idx.shape[1]
-    a_ = np.empty((1, P, 3))
-    b_ = np.empty((1, P, 3))
-    w_ = np.empty((1, P))
+    a_ = np.empty((P, 3))
+    b_ = np.empty((P, 3))
+    w_ = np.empty(P)
     for r in range(nk):
         for i in range(P):
             kk = kab_idx[r, i]
-            w_[0, i] = kab_w[r, i] * c[kk]
-            _cp1(a_[0, i], Xbar[kk])
-            _cp1(b_[0, i], X[kk])
-        R1, rank = _kabsch3(a_[0], b_[0], w_[0])
-        _cp2(Rk[r], R1)
-        okk[r] = rank >= 2
+            w_[i] = kab_w[r, i] * c[kk]
+            _cp1(a_[i], Xbar[kk])
+            _cp1(b_[i], X[kk])
+        okk[r] = _kabsch3_into(a_, b_, w_, Rk[r], KW) >= 2
         if not okk[r]:  # one vector: first -> farthest confident point
             first = -1
             best = -1
             bd = -1.0
             for i in range(P):
-                if w_[0, i] > 0:
+                if w_[i] > 0:
                     kk = kab_idx[r, i]
                     if first < 0:
                         first = kk
                     else:
-                        d = ((X[kk] - X[first]) ** 2).sum()
+                        d = ((X[kk, 0] - X[first, 0]) ** 2 + (X[kk, 1] - X[first, 1]) ** 2
+                             + (X[kk, 2] - X[first, 2]) ** 2)  # fmt: skip
                         if d > bd:
                             bd = d
                             best = kk
             if best >= 0:
-                _cp2(Rk[r], _swing_one(Xbar[best] - Xbar[first], X[best] - X[first])[0])
+                for cc in range(3):
+                    ba[cc] = Xbar[best, cc] - Xbar[first, cc]
+                    bb[cc] = X[best, cc] - X[first, cc]
+                _swing_into(ba, bb, Rk[r], bv)
                 okk[r] = True
     # FILL: missing keypoints of a rigid set predicted from its Kabsch fit
     Xf = X.copy()
@@ -968,8 +1026,8 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
         if not okk[r]:
             continue
         ws = 0.0
-        mu = np.zeros(3)
-        mub = np.zeros(3)
+        mu.fill(0.0)
+        mub.fill(0.0)
         for i in range(P):
             kk = kab_idx[r, i]
             w = kab_w[r, i] * c[kk]
@@ -981,9 +1039,11 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
             kk = fill_idx[r, i]
             if kk < 0 or c[kk] > 0:
                 continue
-            rv = _mv3(Rk[r], Xbar[kk] - mub / ws)
             for cc in range(3):
-                Xf[kk, cc] = mu[cc] / ws + rv[cc]
+                e[cc] = Xbar[kk, cc] - mub[cc] / ws
+            for cc in range(3):
+                Xf[kk, cc] = mu[cc] / ws + (Rk[r, cc, 0] * e[0] + Rk[r, cc, 1] * e[1]
+                                            + Rk[r, cc, 2] * e[2])  # fmt: skip
             cl[kk] = 1e-3
     G = np.empty((24, 3, 3))
     aa = np.zeros((24, 3))
@@ -999,18 +1059,21 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
     elif okt:
         _cp2(G[0], Rk[r_t])
     else:
-        _cp2(G[0], np.eye(3))
+        _eye3(G[0])
     det[0] = ok0 or okt
-    Ls = np.eye(3)
-    rel = np.zeros(3)
+    _eye3(Ls)
+    rel.fill(0.0)
     if okt and ok0:
-        rel = _log_one(_mtm3(G[0], Rk[r_t])) / split.shape[0]
-        Ls = _exp_jr_kernel(rel.reshape(1, 3), _NO)[0][0]
+        _mtm3(G[0], Rk[r_t], M)
+        _log_into(M, rel)
+        for cc in range(3):
+            rel[cc] = rel[cc] / split.shape[0]
+        _exp3(rel[0], rel[1], rel[2], Ls)
         for j in split:
             det[j] = True
     for j in split:
         _cp1(aa[j], rel)
-        _cp2(G[j], _mm3(G[parents[j]], Ls))
+        _mm3(G[parents[j]], Ls, G[j])
     kab_local = np.zeros(24, dtype=np.bool_)
     for st in range(stage_kab.shape[0]):
         for n in range(oc_joint.shape[0]):
@@ -1032,28 +1095,28 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
                     break
             if row < 0:
                 continue
-            d_obs = _wsum(alt_diff[row], Xf)
-            d_rest = _wsum(alt_diff[row], Xbar)
-            good = (d_obs**2).sum() > 1e-12
-            Gp = G[parents[j]].copy()
+            _wsum(alt_diff[row], Xf, d_obs)
+            _wsum(alt_diff[row], Xbar, d_rest)
+            good = d_obs[0] ** 2 + d_obs[1] ** 2 + d_obs[2] ** 2 > 1e-12
+            Gp = G[parents[j]]
+            av = aa[j]
             if good:
-                t_loc = _mtv3(Gp, d_obs)
-                L, av = _swing_one(d_rest, t_loc)
+                _mtv3(Gp, d_obs, t_loc)
+                _swing_into(d_rest, t_loc, L, av)
                 mid, end = hinge[n, 0], hinge[n, 1]
                 if use_hinge and mid >= 0 and c[mid] > 0 and c[end] > 0:
-                    Lt, at, near, on = _hinge_apply(
-                        d_rest.reshape(1, 3), Gp.reshape(1, 3, 3), L.reshape(1, 3, 3),
-                        (X[end] - X[mid]).reshape(1, 3), (Xbar[end] - Xbar[mid]).reshape(1, 3),
-                        hinge_axis[n].reshape(1, 3), s_lo, s_hi,
-                    )  # fmt: skip
-                    if on:
-                        L = Lt[0]
-                        av = _log_one(L) if near[0] else at[0]
+                    for cc in range(3):
+                        d2[cc] = X[end, cc] - X[mid, cc]
+                        r2[cc] = Xbar[end, cc] - Xbar[mid, cc]
+                    w = _hinge_prep(d_rest, Gp, L, d2, r2, s_lo, s_hi, T)
+                    if w > 0:
+                        _hinge_turn(T, hinge_axis[n], w, L, E, Lt)
+                        _cp2(L, Lt)
+                        _log_into(L, av)
             else:
-                L = np.eye(3)
-                av = np.zeros(3)
-            _cp2(G[j], _mm3(Gp, L))
-            _cp1(aa[j], av)
+                _eye3(L)
+                av.fill(0.0)
+            _mm3(Gp, L, G[j])
             det[j] = good
         for jk in range(stage_kab.shape[1]):
             j = stage_kab[st, jk]
@@ -1064,10 +1127,11 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
                     _cp2(G[j], Rk[r] if okk[r] else G[parents[j]])
                     det[j] = okk[r]
                     kab_local[j] = okk[r]
-    _cp1(aa[0], _log_one(G[0]))
+    _log_into(G[0], aa[0])
     for j in range(1, 24):
         if kab_local[j]:
-            _cp1(aa[j], _log_one(_mtm3(G[parents[j]], G[j])))
+            _mtm3(G[parents[j]], G[j], M)
+            _log_into(M, aa[j])
     # Procrustes scale and translation on the articulated model's keypoints
     # (the jac-free kinematics kernel, the signature Kinematics.forward warms: one compile)
     kp = _fk_pos(aa, o, q, parents, order, j_idx, kp_idx, cpair, p_pose, dO, dq, X.shape[0])[3]
@@ -1075,10 +1139,18 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
     s = 1.0
     t = np.zeros(3)
     if ws > 0:
-        mu_m = _wsum(c, kp) / ws
-        mu_o = _wsum(c, X) / ws
-        if (c > 0).sum() < 2:
-            t = mu_o - mu_m
+        _wsum(c, kp, mu_m)
+        _wsum(c, X, mu_o)
+        npos = 0
+        for k in range(c.shape[0]):
+            if c[k] > 0:
+                npos += 1
+        for r in range(3):
+            mu_m[r] = mu_m[r] / ws
+            mu_o[r] = mu_o[r] / ws
+        if npos < 2:
+            for r in range(3):
+                t[r] = mu_o[r] - mu_m[r]
         else:
             num = 0.0
             den = 0.0
@@ -1090,8 +1162,12 @@ def _kama_kernel(X, c, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_j
             s = num / den if den > 1e-18 else 1.0
             if not np.isfinite(s) or s <= 1e-6:
                 s = 1.0
-            t = mu_o - s * mu_m
-    return aa, s, t, s * kp + t, det
+            for r in range(3):
+                t[r] = mu_o[r] - s * mu_m[r]
+    for k in range(kp.shape[0]):  # the model keypoints placed (in place)
+        for r in range(3):
+            kp[k, r] = s * kp[k, r] + t[r]
+    return aa, s, t, kp, det
 
 
 @njit
