@@ -428,6 +428,21 @@ def format_table(rows: list[tuple[str, str]]) -> str:
     return "\n".join(f"  {k:<{w}}  {v}" for k, v in rows)
 
 
+def _check_not_a_file_output(cfg, outs: dict) -> None:
+    """``--out-poses``/``--out-recording`` must not be the file of an enabled bvh or amass
+    output of the config (the last writer would replace the other's take)."""
+    base = Path(cfg.source).resolve().parent if cfg.source else Path.cwd()
+    for i, o in enumerate(cfg.outputs):
+        if not o.enabled or o.kind not in ("bvh", "amass") or not o.path:
+            continue
+        p = Path(o.path).expanduser()
+        p = (p if p.is_absolute() else base / p).resolve()
+        for flag, out in outs.items():
+            if out and Path(out).expanduser().resolve() == p:
+                raise ConfigError(f"{flag} {out} is the file of outputs[{i}] ({o.kind}): give one of them "
+                                  "another path (or --no-outputs)")  # fmt: skip
+
+
 def main(args) -> int:
     check_output_path(args.out_poses, "--out-poses", args.inputs)
     if args.out_recording:
@@ -439,6 +454,7 @@ def main(args) -> int:
     base = load_config(args.config) if args.config else None
     names = args.names.split(",") if args.names else None
     cfg = replay_config(args.inputs, base, realtime=args.realtime, names=names, outputs=not args.no_outputs)
+    _check_not_a_file_output(cfg, {"--out-poses": args.out_poses, "--out-recording": args.out_recording})
     calib = None
     if args.calib:
         calib = load_calibration_any(args.calib)

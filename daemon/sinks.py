@@ -223,8 +223,9 @@ class EventSink(Sink):
         if self.connected:
             try:
                 self._close()
-            except Exception as e:  # noqa: BLE001
+            except Exception as e:  # noqa: BLE001 - reported (a file sink: where its take is)
                 self._error(e)
+                log.error("sink %s: close: %s", self.name, e)
         self.connected = False
 
     def stats(self) -> dict:

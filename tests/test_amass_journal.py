@@ -213,8 +213,9 @@ def test_two_sinks_on_one_path_each_keep_their_take(tmp_path):
         feed(s, _poses(n))
     for s in sinks:
         s.stop(2.0)
-    got = sorted((Path(s.stats()["path"]).name, np.load(s.stats()["path"])["poses"].shape[0]) for s in sinks)
-    assert got == [("take-2.npz", 20), ("take.npz", 30)]
+    got = {Path(s.stats()["path"]).name: (np.load(s.stats()["path"])["poses"].shape[0], n)
+           for s, n in zip(sinks, (30, 20), strict=True)}  # (which opens first is a race)
+    assert sorted(got) == ["take-2.npz", "take.npz"] and all(a == b for a, b in got.values())
     assert all(s.stats()["errors"] == 0 for s in sinks)
     assert not list(tmp_path.glob("*.partial")) and not list(tmp_path.glob("*.tmp"))
 
@@ -340,3 +341,76 @@ def test_a_dead_process_temporary_file_is_removed(tmp_path):
     (tmp_path / f"take.npz.{os.getpid()}.tmp").write_bytes(b"ours, being written")
     amass.recover_leftovers(tmp_path / "take.npz")
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"take.npz.{os.getpid()}.tmp"]
+
+
+def test_a_disk_with_little_room_takes_what_fits_and_is_retried_slowly(tmp_path, monkeypatch, caplog):
+    """Free space for a few records only: whole parts of the buffer go in as they fit,
+    retries come every FLUSH_S (not on every pose), the failure and the recovery are
+    logged once each."""
+    real = os.write
+    room = {"bytes": None, "calls": 0}
+
+    def write(fd, data):
+        room["calls"] += 1
+        if room["bytes"] is not None:
+            if len(data) > room["bytes"]:
+                n = real(fd, bytes(data)[: room["bytes"]])
+                room["bytes"] -= n
+                raise OSError(28, "No space left on device")
+            room["bytes"] -= len(data)
+        return real(fd, data)
+
+    monkeypatch.setattr(amass.os, "write", write)
+    monkeypatch.setattr(amass, "FLUSH_S", 3600.0)
+    w = AmassWriter(tmp_path / "r.npz")
+    poses = _poses(200)
+    for p in poses[:30]:
+        w.write(p)  # the header and the first 30 records
+    rec = amass._record_dtype(10).itemsize
+    room["bytes"] = 45 * rec  # one more part of 30 fits, not two
+    caplog.set_level("WARNING", logger="mocapd.drivers.outputs.amass")
+    errors = 0
+    for p in poses[30:150]:
+        try:
+            w.write(p)
+        except RecordingError:
+            errors += 1
+    assert errors == 1 and room["calls"] <= 4  # one failure, then no retry within FLUSH_S
+    assert len(read_journal(w.journal)[1]) == 60  # what fitted: whole records only
+    assert sum("the take goes on in memory" in r.message for r in caplog.records) == 1
+    room["bytes"] = None  # room again
+    for p in poses[150:]:
+        w.write(p)
+    w.close()
+    assert sum("writable again" in r.message for r in caplog.records) == 1
+    z = np.load(tmp_path / "r.npz")
+    np.testing.assert_array_equal(z["timestamps_ns"], [p.timestamp_ns for p in poses])
+
+
+def test_a_journal_with_bad_header_values_is_refused_not_fatal(tmp_path, capsys):
+    good = _crashed_take(tmp_path, 5)
+    bad = tmp_path / "take-9.npz.partial"
+    bad.write_bytes(b'{"magic": "mocapd-amass-journal", "version": 1, "n_betas": 10, "fps": "x"}\n' + b"\0" * 900)
+    assert cli_main(["recover", str(bad), str(journal_of(good))]) == 2
+    err = capsys.readouterr().err
+    assert "take-9.npz.partial" in err and "fps" in err and "Traceback" not in err
+    assert np.load(good)["poses"].shape == (5, 72) and bad.exists()
+    (s,) = build_sinks([OutputConfig(kind="amass", path="take.npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, _poses(4))
+    s.stop(2.0)
+    assert np.load(s.stats()["path"])["poses"].shape == (4, 72) and s.stats()["errors"] == 0
+    assert bad.exists() and not list(tmp_path.glob("*.tmp"))
+
+
+def test_replay_refuses_out_poses_on_a_file_output(tmp_path):
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.errors import ConfigError
+    from mocapd.daemon.replay import _check_not_a_file_output
+
+    cfg = tmp_path / "run.toml"
+    cfg.write_text('[[outputs]]\nkind = "amass"\npath = "out/take.npz"\n')
+    c = load_config(cfg)
+    with pytest.raises(ConfigError, match=r"--out-poses .* is the file of outputs\[0\] \(amass\)"):
+        _check_not_a_file_output(c, {"--out-poses": str(tmp_path / "out" / "take.npz")})
+    _check_not_a_file_output(c, {"--out-poses": str(tmp_path / "out" / "poses.npz"), "--out-recording": None})

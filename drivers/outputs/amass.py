@@ -22,7 +22,8 @@ npz when the next AMASS sink opens on the same path (:func:`recover_leftovers`) 
 with ``mocapd recover FILE.npz.partial``; an empty one (a crash before the first
 frame) is removed. A write error (a full disk) keeps the take: the journal is cut back
 to its last whole record, the frames stay buffered (up to ``MAX_BUFFERED``; beyond, the
-oldest are counted as ``lost``) and the write is retried every ``FLUSH_S``.
+oldest are counted as ``lost``) and the write is retried every ``FLUSH_S`` (the first
+failure and the recovery logged), in parts of whole records: what fits is kept.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import fcntl
 import glob
 import json
 import logging
+import math
 import os
 import time
 from pathlib import Path
@@ -112,7 +114,14 @@ def read_journal(journal: Path) -> tuple[dict | None, np.ndarray | None]:
         head = json.loads(line)
         if head.get("magic") != _MAGIC or head.get("version") != _VERSION:
             raise ValueError("not a version 1 journal")
-        nb = int(head["n_betas"])
+        nb = head["n_betas"]
+        if not isinstance(nb, int) or not 1 <= nb <= 300:
+            raise ValueError(f"n_betas {nb!r}")
+        fps = head.get("fps")
+        if fps is not None and not (isinstance(fps, int | float) and math.isfinite(fps) and fps > 0):
+            raise ValueError(f"fps {fps!r}")
+        if not isinstance(head.get("gender", "neutral"), str):
+            raise ValueError(f"gender {head.get('gender')!r}")
     except (ValueError, KeyError, TypeError, AttributeError) as e:
         raise RecordingError(f"{journal}: not an mocapd AMASS journal ({e})") from e
     dt = _record_dtype(nb)
@@ -243,6 +252,7 @@ class AmassWriter:
         self._buf: list[tuple] = []
         self._good = 0  # journal bytes known whole
         self._flushed_at = time.monotonic()
+        self._failing = False  # the last append was refused (retried every FLUSH_S)
 
     def _header(self, n_betas: int) -> None:
         self._n_betas = n_betas
@@ -292,7 +302,7 @@ class AmassWriter:
             del self._buf[:drop]
             self.lost += drop
             self.frames -= drop
-        if len(self._buf) >= FLUSH_FRAMES:
+        if len(self._buf) >= FLUSH_FRAMES and not self._failing:
             self.flush()
         else:
             self.flush_if_due()
@@ -303,15 +313,28 @@ class AmassWriter:
             self.flush()
 
     def flush(self) -> None:
-        """The buffered frames onto the disk (journal appended, fsync'd); the header with
-        the first. A refused write keeps them buffered (RecordingError; retried)."""
+        """The buffered frames onto the disk (journal appended, fsync'd) in parts of
+        FLUSH_FRAMES records; the header with the first. A refused write keeps what did not
+        fit buffered (RecordingError; retried every FLUSH_S: the first failure and the
+        recovery are logged)."""
         if not self._buf or self._fd is None:
             return
-        self._flushed_at = time.monotonic()  # (a failing disk is retried every FLUSH_S)
-        if self._good == 0:
-            self._header(self._n_betas)
-        self._append(np.array(self._buf, dtype=self._dtype).tobytes())
-        self._buf.clear()
+        self._flushed_at = time.monotonic()
+        try:
+            if self._good == 0:
+                self._header(self._n_betas)
+            while self._buf:
+                part = self._buf[:FLUSH_FRAMES]
+                self._append(np.array(part, dtype=self._dtype).tobytes())
+                del self._buf[: len(part)]
+        except RecordingError as e:
+            if not self._failing:
+                log.warning("%s; the take goes on in memory (up to %d frames)", e, MAX_BUFFERED)
+            self._failing = True
+            raise
+        if self._failing:
+            log.warning("%s: writable again, the take's buffered frames are on disk", self.journal)
+            self._failing = False
 
     def _release(self) -> None:
         if self._fd is not None:
