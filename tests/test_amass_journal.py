@@ -414,3 +414,19 @@ def test_replay_refuses_out_poses_on_a_file_output(tmp_path):
     with pytest.raises(ConfigError, match=r"--out-poses .* is the file of outputs\[0\] \(amass\)"):
         _check_not_a_file_output(c, {"--out-poses": str(tmp_path / "out" / "take.npz")})
     _check_not_a_file_output(c, {"--out-poses": str(tmp_path / "out" / "poses.npz"), "--out-recording": None})
+
+
+def test_a_take_without_frames_leaves_no_file(tmp_path):
+    """Nobody in view, or a reload before the first pose: no empty take, no journal, and
+    the next take gets the plain name (as the BVH sink)."""
+    for _ in range(2):
+        (s,) = build_sinks([OutputConfig(kind="amass", path="take.npz")], config_dir=tmp_path)
+        s.start()
+        assert wait_connected(s)
+        s.stop(2.0)
+    assert not list(tmp_path.iterdir())
+    (s,) = build_sinks([OutputConfig(kind="amass", path="take.npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, _poses(3))
+    s.stop(2.0)
+    assert [p.name for p in tmp_path.iterdir()] == ["take.npz"]

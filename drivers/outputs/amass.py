@@ -343,8 +343,10 @@ class AmassWriter:
 
     def close(self) -> None:
         """Write the npz (from the journal) and remove the journal. A take with no frame
-        writes an empty npz. On a write error the journal stays (what reached it is not
-        lost) and RecordingError names both files and any frames that never reached it."""
+        writes nothing (as the BVH sink: a daemon that ran with nobody in view, a reload
+        before the first pose, leaves no empty take). On a write error the journal stays
+        (what reached it is not lost) and RecordingError names both files and any frames
+        that never reached it."""
         if self._fd is None:
             return
         try:
@@ -354,11 +356,12 @@ class AmassWriter:
             self._release()
             raise RecordingError(f"{e}: {unsaved} frames could not be written; the rest of the take "
                                  f"is in {self.journal} (mocapd recover)") from e  # fmt: skip
+        if self._good == 0:
+            self.journal.unlink(missing_ok=True)
+            self._release()
+            return
         try:
-            if self._good == 0:
-                rec = np.zeros(0, dtype=_record_dtype(self._n_betas))
-            else:
-                _head, rec = read_journal(self.journal)
+            _head, rec = read_journal(self.journal)
             _write_npz(self.path, rec, self.fps, self.gender, self._n_betas)
         except RecordingError as e:
             self._release()
@@ -399,7 +402,10 @@ class AmassSink(EventSink):
         if self.path.exists():  # taken while this take ran (another program): beside it
             self.path = w.path = take_path(self.path, reserve=JOURNAL_SUFFIX, self_reserved=w.journal)
         w.close()
-        log.info("AMASS npz %s: %d frames", self.path, w.frames)
+        if w.frames:
+            log.info("AMASS npz %s: %d frames", self.path, w.frames)
+        else:
+            log.info("AMASS take on %s: no frame, nothing written", self.path)
 
     def stats(self) -> dict:
         w = self.writer
