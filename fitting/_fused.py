@@ -19,9 +19,10 @@ and builds the dense 78 x 86 data Jacobian. Here everything one solve needs runs
 - the joint-limit prior (``prior._limit_kernel``), shape prior and temporal term as in
   :meth:`Refiner.evaluate`; a hand-written Cholesky for the damped system;
 - the accept/reject loop of :meth:`Refiner.solve_lm_reference` (Marquardt damping, per-joint
-  step cap, limit correction, early stop), with one saving: a candidate step is first
-  evaluated for its cost alone; its Jacobian and H are formed only once it is accepted
-  and another iteration follows.
+  step cap, limit correction, early stop), with two savings: a candidate step is first
+  evaluated for its cost alone, its Jacobian and H formed only once it is accepted and
+  another iteration follows; the limit correction's re-solve refactors the damped system
+  only from its first changed column.
 
 Tests compare both solvers with the reference ones and :func:`evaluate` with
 :meth:`Refiner.evaluate` and finite differences (tests/test_fitting_fused.py).
@@ -209,6 +210,49 @@ def _rest(b, o_base, o_lin, q_base, q_lin):
 
 
 @njit
+def _proj_row(k0, k1, k2, Rv, f):
+    """One row of a view's weighted projection derivative: f (k0, k1, k2) Rv, as a tuple."""
+    return (f * (k0 * Rv[0, 0] + k1 * Rv[1, 0] + k2 * Rv[2, 0]),
+            f * (k0 * Rv[0, 1] + k1 * Rv[1, 1] + k2 * Rv[2, 1]),
+            f * (k0 * Rv[0, 2] + k1 * Rv[1, 2] + k2 * Rv[2, 2]))  # fmt: skip
+
+
+@njit
+def _add_jtb(H, Jk, Bk, cols, nc):
+    """H[c_i, c_j] += Jk[:, i] . Bk[:, j] for i <= j < nc (c = cols, increasing: H's upper
+    triangle), four rows at a time: each column of Bk (and its H column index) is loaded once
+    for the four rows (~40 % less time than row by row, which those loads bound); every entry
+    gets the same expression as row by row, so the same numbers."""
+    i = 0
+    while i < nc:
+        if i + 4 > nc:  # the last rows one by one
+            ci = cols[i]
+            a0, a1, a2 = Jk[0, i], Jk[1, i], Jk[2, i]
+            for j in range(i, nc):
+                H[ci, cols[j]] += a0 * Bk[0, j] + a1 * Bk[1, j] + a2 * Bk[2, j]
+            i += 1
+            continue
+        for r in range(4):  # the four rows' own triangle
+            ci = cols[i + r]
+            a0, a1, a2 = Jk[0, i + r], Jk[1, i + r], Jk[2, i + r]
+            for j in range(i + r, i + 4):
+                H[ci, cols[j]] += a0 * Bk[0, j] + a1 * Bk[1, j] + a2 * Bk[2, j]
+        c0, c1, c2, c3 = cols[i], cols[i + 1], cols[i + 2], cols[i + 3]
+        a0, a1, a2 = Jk[0, i], Jk[1, i], Jk[2, i]
+        b0, b1, b2 = Jk[0, i + 1], Jk[1, i + 1], Jk[2, i + 1]
+        d0, d1, d2 = Jk[0, i + 2], Jk[1, i + 2], Jk[2, i + 2]
+        f0, f1, f2 = Jk[0, i + 3], Jk[1, i + 3], Jk[2, i + 3]
+        for j in range(i + 4, nc):
+            cj = cols[j]
+            B0, B1, B2 = Bk[0, j], Bk[1, j], Bk[2, j]
+            H[c0, cj] += a0 * B0 + a1 * B1 + a2 * B2
+            H[c1, cj] += b0 * B0 + b1 * B1 + b2 * B2
+            H[c2, cj] += d0 * B0 + d1 * B1 + d2 * B2
+            H[c3, cj] += f0 * B0 + f1 * B1 + f2 * B2
+        i += 4
+
+
+@njit
 def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
     """Cost of the refinement at x; mode 0: cost only, 1: + g = J^T r (H untouched),
     2: + H = J^T J (damping-free normal equations, all terms). ``fr`` = (tabs, bfix, X, wq3,
@@ -224,14 +268,11 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
     nbf = nb if fit_shape else 0
     i_s = _NT + nbf
     n_params = i_s + 4
-    theta = x[:_NT].copy().reshape(24, 3)
-    if fit_shape:
-        b = x[_NT : _NT + nb].copy()
-    else:
-        b = bfix
+    theta = x[:_NT].reshape(24, 3)
+    b = x[_NT : _NT + nb] if fit_shape else bfix
     o, q = _rest(b, o_base, o_lin, q_base, q_lin)
     s = x[i_s]
-    t = x[i_s + 1 : i_s + 4]
+    t = (x[i_s + 1], x[i_s + 2], x[i_s + 3])
     jac = mode > 0
     R, Mw = _exp_jr_kernel(theta, jac)
     G = np.empty((24, 3, 3))
@@ -245,15 +286,10 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
                 gj[j, r] = o[j, r]
         else:
             for r in range(3):
+                g0, g1, g2 = G[p, r, 0], G[p, r, 1], G[p, r, 2]
                 for cc in range(3):
-                    G[j, r, cc] = (
-                        G[p, r, 0] * R[j, 0, cc]
-                        + G[p, r, 1] * R[j, 1, cc]
-                        + G[p, r, 2] * R[j, 2, cc]
-                    )
-                gj[j, r] = (
-                    gj[p, r] + G[p, r, 0] * o[j, 0] + G[p, r, 1] * o[j, 1] + G[p, r, 2] * o[j, 2]
-                )
+                    G[j, r, cc] = g0 * R[j, 0, cc] + g1 * R[j, 1, cc] + g2 * R[j, 2, cc]
+                gj[j, r] = gj[p, r] + g0 * o[j, 0] + g1 * o[j, 1] + g2 * o[j, 2]
     npair = j_idx.shape[0]
     if p_pose.shape[0] > 0:
         pf = np.empty(23 * 9)
@@ -267,23 +303,20 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
     kp[:] = 0.0
     for n in range(npair):
         i = j_idx[n]
+        k = kp_idx[n]
+        q0, q1, q2, cn = q[n, 0], q[n, 1], q[n, 2], c[n]
         for r in range(3):
-            term[n, r] = (
-                G[i, r, 0] * q[n, 0] + G[i, r, 1] * q[n, 1] + G[i, r, 2] * q[n, 2] + c[n] * gj[i, r]
-            )
-            kp[kp_idx[n], r] += term[n, r]
+            tr = G[i, r, 0] * q0 + G[i, r, 1] * q1 + G[i, r, 2] * q2 + cn * gj[i, r]
+            term[n, r] = tr
+            kp[k, r] += tr
     # data terms per keypoint: cost, W_k (3x3), e_k (3) = J-space residual weights
     W = np.zeros((26, 3, 3))
     e = np.zeros((26, 3))
     used = np.zeros(26, dtype=np.bool_)
     cost = 0.0
-    P = np.empty(3)
-    hh = np.empty(3)
-    M = np.empty((2, 3))
     nv = Ks.shape[0]
     for k in range(26):
-        for a in range(3):
-            P[a] = s * kp[k, a] + t[a]
+        P = (s * kp[k, 0] + t[0], s * kp[k, 1] + t[1], s * kp[k, 2] + t[2])
         if has3 and wq3[k] > 0:
             w2 = wq3[k] * wq3[k]
             for a in range(3):
@@ -298,46 +331,45 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
                 continue
             K = Ks[v]
             Rv = Rs[v]
-            hh[:] = 0.0
+            h0 = h1 = h2 = 0.0
             for a in range(3):
                 xc = ts[v, a] + Rv[a, 0] * P[0] + Rv[a, 1] * P[1] + Rv[a, 2] * P[2]
-                for bb in range(3):
-                    hh[bb] += K[bb, a] * xc
-            front = hh[2] > 1e-6
-            hz = hh[2] if front else 1.0
+                h0 += K[0, a] * xc
+                h1 += K[1, a] * xc
+                h2 += K[2, a] * xc
+            front = h2 > 1e-6
+            hz = h2 if front else 1.0
             wq = np.sqrt(w_2d * cf) if front else 0.0
-            u0 = hh[0] / hz
-            u1 = hh[1] / hz
+            u0 = h0 / hz
+            u1 = h1 / hz
             r0 = (u0 - uvs[v, k, 0]) * wq
             r1 = (u1 - uvs[v, k, 1]) * wq
             cost += r0 * r0 + r1 * r1
             if not jac or wq == 0.0:
                 continue
             f = wq / hz
-            for bb in range(3):
-                d0 = (K[0, 0] - u0 * K[2, 0]) * Rv[0, bb] + (K[0, 1] - u0 * K[2, 1]) * Rv[1, bb]
-                d0 += (K[0, 2] - u0 * K[2, 2]) * Rv[2, bb]
-                d1 = (K[1, 0] - u1 * K[2, 0]) * Rv[0, bb] + (K[1, 1] - u1 * K[2, 1]) * Rv[1, bb]
-                d1 += (K[1, 2] - u1 * K[2, 2]) * Rv[2, bb]
-                M[0, bb] = f * d0
-                M[1, bb] = f * d1
+            M0 = _proj_row(K[0, 0] - u0 * K[2, 0], K[0, 1] - u0 * K[2, 1], K[0, 2] - u0 * K[2, 2],
+                           Rv, f)  # fmt: skip
+            M1 = _proj_row(K[1, 0] - u1 * K[2, 0], K[1, 1] - u1 * K[2, 1], K[1, 2] - u1 * K[2, 2],
+                           Rv, f)  # fmt: skip
             for a in range(3):
-                e[k, a] += M[0, a] * r0 + M[1, a] * r1
+                e[k, a] += M0[a] * r0 + M1[a] * r1
                 for bb in range(3):
-                    W[k, a, bb] += M[0, a] * M[0, bb] + M[1, a] * M[1, bb]
+                    W[k, a, bb] += M0[a] * M0[bb] + M1[a] * M1[bb]
             used[k] = True
     # priors
     pc, pg, Hl, act, _r2 = _limit_kernel(theta, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, jac)
     if w_pose > 0:
         cost += w_pose * pc
     if fit_shape:  # shape prior (beta - mu)^T prec (beta - mu)
-        db = b - mu
-        pdb = np.zeros(nb)
+        pdb = np.empty(nb)
         for i in range(nb):
+            v = 0.0
             for j in range(nb):
-                pdb[i] += prec[i, j] * db[j]
+                v += prec[i, j] * (b[j] - mu[j])
+            pdb[i] = v
         for i in range(nb):
-            cost += db[i] * pdb[i]
+            cost += (b[i] - mu[i]) * pdb[i]
     if temporal:
         for i in range(_NT):
             d_ = x[i] - th_prev[i]
@@ -345,21 +377,20 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
     if not jac:
         return cost, act
     g[:] = 0.0
-    for j in range(24):  # Mw = G Jr: dtheta -> world rotation vector
-        Jr = Mw[j].copy()
-        for r in range(3):
-            for cc in range(3):
-                Mw[j, r, cc] = (
-                    G[j, r, 0] * Jr[0, cc] + G[j, r, 1] * Jr[1, cc] + G[j, r, 2] * Jr[2, cc]
-                )
-    nka = combo_a.shape[0]
-    lever = np.zeros((nka, 3))
+    for j in range(24):  # Mw = G Jr: dtheta -> world rotation vector (in place, by columns)
+        for cc in range(3):
+            jr0, jr1, jr2 = Mw[j, 0, cc], Mw[j, 1, cc], Mw[j, 2, cc]
+            for r in range(3):
+                Mw[j, r, cc] = G[j, r, 0] * jr0 + G[j, r, 1] * jr1 + G[j, r, 2] * jr2
+    lever = np.zeros((combo_a.shape[0], 3))
     for n in range(npair):
+        t0, t1, t2, cn = term[n, 0], term[n, 1], term[n, 2], c[n]
         for ci in range(pc_ptr[n], pc_ptr[n + 1]):
             cb = pc_cb[ci]
             a = combo_a[cb]
-            for r in range(3):
-                lever[cb, r] += term[n, r] - c[n] * gj[a, r]
+            lever[cb, 0] += t0 - cn * gj[a, 0]
+            lever[cb, 1] += t1 - cn * gj[a, 1]
+            lever[cb, 2] += t2 - cn * gj[a, 2]
     if mode == 1:
         # gradient only: pose by levers, s and t directly, betas in reverse mode
         for k in range(26):
@@ -389,25 +420,28 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
                 if not used[k]:
                     continue
                 i = j_idx[n]
+                ek = (e[k, 0], e[k, 1], e[k, 2])
+                cn = c[n]
                 for cc in range(3):
-                    ge = G[i, 0, cc] * e[k, 0] + G[i, 1, cc] * e[k, 1] + G[i, 2, cc] * e[k, 2]
+                    ge = G[i, 0, cc] * ek[0] + G[i, 1, cc] * ek[1] + G[i, 2, cc] * ek[2]
                     for bb in range(nb):
                         g[_NT + bb] += s * dq[n, cc, bb] * ge
-                    Y[i, cc] += c[n] * e[k, cc]
+                    Y[i, cc] += cn * ek[cc]
             for jj in range(23, -1, -1):
                 j = order[jj]
                 p = parents[j]
+                yj = (Y[j, 0], Y[j, 1], Y[j, 2])
                 if p < 0:
                     for cc in range(3):
                         for bb in range(nb):
-                            g[_NT + bb] += s * dO[j, cc, bb] * Y[j, cc]
+                            g[_NT + bb] += s * dO[j, cc, bb] * yj[cc]
                 else:
                     for cc in range(3):
-                        ge = G[p, 0, cc] * Y[j, 0] + G[p, 1, cc] * Y[j, 1] + G[p, 2, cc] * Y[j, 2]
+                        ge = G[p, 0, cc] * yj[0] + G[p, 1, cc] * yj[1] + G[p, 2, cc] * yj[2]
                         for bb in range(nb):
                             g[_NT + bb] += s * dO[j, cc, bb] * ge
                     for cc in range(3):
-                        Y[p, cc] += Y[j, cc]
+                        Y[p, cc] += yj[cc]
     else:
         # normal equations: per keypoint J_k (3 x n_k) on its nonzero columns
         nka_max = 0
@@ -427,18 +461,24 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
                     _cp2(dg[j], dO[j])
                 else:
                     for r in range(3):
+                        g0, g1, g2 = G[p, r, 0], G[p, r, 1], G[p, r, 2]
                         for bb in range(nb):
-                            dg[j, r, bb] = dg[p, r, bb] + (G[p, r, 0] * dO[j, 0, bb] + G[p, r, 1] * dO[j, 1, bb]
-                                                           + G[p, r, 2] * dO[j, 2, bb])  # fmt: skip
+                            dg[j, r, bb] = dg[p, r, bb] + (g0 * dO[j, 0, bb] + g1 * dO[j, 1, bb]
+                                                           + g2 * dO[j, 2, bb])  # fmt: skip
             for n in range(npair):
                 k = kp_idx[n]
                 if not used[k]:
                     continue
                 i = j_idx[n]
-                for r in range(3):
-                    for bb in range(nb):
-                        Jb[k, r, bb] += (G[i, r, 0] * dq[n, 0, bb] + G[i, r, 1] * dq[n, 1, bb]
-                                         + G[i, r, 2] * dq[n, 2, bb] + c[n] * dg[i, r, bb])  # fmt: skip
+                cn = c[n]
+                g00, g01, g02 = G[i, 0, 0], G[i, 0, 1], G[i, 0, 2]
+                g10, g11, g12 = G[i, 1, 0], G[i, 1, 1], G[i, 1, 2]
+                g20, g21, g22 = G[i, 2, 0], G[i, 2, 1], G[i, 2, 2]
+                for bb in range(nb):  # the three rows together: dq loaded once (~20 % faster)
+                    q0, q1, q2 = dq[n, 0, bb], dq[n, 1, bb], dq[n, 2, bb]
+                    Jb[k, 0, bb] += g00 * q0 + g01 * q1 + g02 * q2 + cn * dg[i, 0, bb]
+                    Jb[k, 1, bb] += g10 * q0 + g11 * q1 + g12 * q2 + cn * dg[i, 1, bb]
+                    Jb[k, 2, bb] += g20 * q0 + g21 * q1 + g22 * q2 + cn * dg[i, 2, bb]
         for i in range(n_params):
             for j in range(n_params):
                 H[i, j] = 0.0
@@ -472,22 +512,21 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
                     Jk[r, nc] = 1.0 if r == a else 0.0
                 cols[nc] = i_s + 1 + a
                 nc += 1
-            Wk = W[k]
+            w00, w01, w02 = W[k, 0, 0], W[k, 0, 1], W[k, 0, 2]
+            w10, w11, w12 = W[k, 1, 0], W[k, 1, 1], W[k, 1, 2]
+            w20, w21, w22 = W[k, 2, 0], W[k, 2, 1], W[k, 2, 2]
             for j in range(nc):
                 j0, j1, j2 = Jk[0, j], Jk[1, j], Jk[2, j]
-                Bk[0, j] = Wk[0, 0] * j0 + Wk[0, 1] * j1 + Wk[0, 2] * j2
-                Bk[1, j] = Wk[1, 0] * j0 + Wk[1, 1] * j1 + Wk[1, 2] * j2
-                Bk[2, j] = Wk[2, 0] * j0 + Wk[2, 1] * j1 + Wk[2, 2] * j2
+                Bk[0, j] = w00 * j0 + w01 * j1 + w02 * j2
+                Bk[1, j] = w10 * j0 + w11 * j1 + w12 * j2
+                Bk[2, j] = w20 * j0 + w21 * j1 + w22 * j2
             e0, e1, e2 = e[k, 0], e[k, 1], e[k, 2]
             for i in range(nc):
-                ci_ = cols[i]
-                a0, a1, a2 = Jk[0, i], Jk[1, i], Jk[2, i]
-                g[ci_] += a0 * e0 + a1 * e1 + a2 * e2
-                for j in range(i, nc):  # cols are increasing: upper triangle of H
-                    H[ci_, cols[j]] += a0 * Bk[0, j] + a1 * Bk[1, j] + a2 * Bk[2, j]
-        for i in range(n_params):
-            for j in range(i + 1, n_params):
-                H[j, i] = H[i, j]
+                g[cols[i]] += Jk[0, i] * e0 + Jk[1, i] * e1 + Jk[2, i] * e2
+            _add_jtb(H, Jk, Bk, cols, nc)
+        for i in range(n_params):  # lower = upper triangle, written by rows (strided reads, not
+            for j in range(i):  # strided writes: half the time)
+                H[i, j] = H[j, i]
     # prior terms
     if w_pose > 0:
         for j in range(1, 24):
@@ -513,10 +552,10 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
 
 
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
-def _chol_solve_factored(L, rhs):
-    """Solve with the lower factor :func:`_cholesky_solve` left in L."""
+def _chol_solve_factored(L, y):
+    """Solve with the lower factor :func:`_cholesky_solve` left in L, in place: the right-hand
+    side y becomes the solution. -> y."""
     m = L.shape[0]
-    y = rhs.copy()
     for i in range(m):
         s = y[i]
         for k in range(i):
@@ -534,11 +573,14 @@ def _chol_solve_factored(L, rhs):
 # only, 17 instead of 44 us for the 86 x 86 system; no other fast-math assumption (a NaN or
 # non-positive pivot is still caught).
 @numba.njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz", "arcp"})
-def _cholesky_solve(A, rhs):
-    """Solve A x = rhs for symmetric A in place (lower Cholesky factor overwrites A);
-    -> (x, ok) (ok False: not positive definite)."""
+def _cholesky_solve(A, rhs, p0=0):
+    """Solve A x = rhs for symmetric A in place (lower Cholesky factor overwrites A, x
+    overwrites rhs); -> (x, ok) (ok False: not positive definite, rhs untouched). With p0,
+    the factor's first p0 columns are already in A (a factor's leading columns depend only
+    on A's leading columns: a system changed from column p0 on is refactored from there,
+    with the same numbers as from the start)."""
     m = A.shape[0]
-    for j in range(m):
+    for j in range(p0, m):
         d = A[j, j]
         for k in range(j):
             d -= A[j, k] * A[j, k]
@@ -556,60 +598,90 @@ def _cholesky_solve(A, rhs):
 
 
 @njit
-def _lm_step(H, g, lam, max_step, free, n_params):
+def _lm_step(H, g, lam, max_step, free, A, rhs, step, p0):
     """Damped Gauss-Newton step on the free columns, each joint's rotation capped at
-    max_step (Refiner._lm_step). -> (step, ok)."""
+    max_step (Refiner._lm_step), into step (n_params,); A (m, m), rhs (m,) work arrays for
+    the m free columns. p0 > 0: A holds the factor of the last call (same lam), whose first
+    p0 columns hold for this system too (H changed only in rows and columns of free columns
+    p0 on). -> ok (False: not positive definite, step undefined)."""
     m = free.shape[0]
-    A = np.empty((m, m))
-    rhs = np.empty(m)
     for i in range(m):
         fi = free[i]
-        for j in range(i + 1):
-            A[i, j] = H[fi, free[j]]
-        A[i, i] = A[i, i] * (1.0 + lam) + 1e-9
+        if i >= p0:
+            for j in range(p0, i + 1):
+                A[i, j] = H[fi, free[j]]
+            A[i, i] = A[i, i] * (1.0 + lam) + 1e-9
         rhs[i] = -g[fi]
-    dx, ok = _cholesky_solve(A, rhs)
-    step = np.zeros(n_params)
+    dx, ok = _cholesky_solve(A, rhs, p0)
     if not ok:
-        return step, False
+        return False
+    step[:] = 0.0
     for i in range(m):
         step[free[i]] = dx[i]
     mx = 0.0
-    mag = np.empty(24)
     for j in range(24):
-        mag[j] = np.sqrt(step[3 * j] ** 2 + step[3 * j + 1] ** 2 + step[3 * j + 2] ** 2)
-        mx = max(mx, mag[j])
+        mx = max(mx, _norm3(step, 3 * j))
     if mx > max_step:
         for j in range(24):
-            f = min(1.0, max_step / max(mag[j], 1e-12))
+            f = min(1.0, max_step / max(_norm3(step, 3 * j), 1e-12))
             for cc in range(3):
                 step[3 * j + cc] *= f
-    return step, True
+    return True
+
+
+@njit
+def _norm3(v, i):
+    """|v[i : i + 3]|."""
+    return np.sqrt(v[i] ** 2 + v[i + 1] ** 2 + v[i + 2] ** 2)
 
 
 @njit
 def _quad(H, g, step):
-    """2 g.step + step^T H step (the undamped model's change)."""
+    """2 g.step + step^T H step (the undamped model's change). The rows' sums four at a
+    time: four independent chains instead of one bound by the add latency (~40 % faster),
+    each summed in its own order as row by row."""
     n = step.shape[0]
     v = 0.0
-    for i in range(n):
-        si = step[i]
-        if si == 0.0:
-            continue
+    i = 0
+    while i + 4 <= n:
+        h0 = h1 = h2 = h3 = 0.0
+        for j in range(n):
+            sj = step[j]
+            h0 += H[i, j] * sj
+            h1 += H[i + 1, j] * sj
+            h2 += H[i + 2, j] * sj
+            h3 += H[i + 3, j] * sj
+        v = _quad_row(v, step[i], g[i], h0)
+        v = _quad_row(v, step[i + 1], g[i + 1], h1)
+        v = _quad_row(v, step[i + 2], g[i + 2], h2)
+        v = _quad_row(v, step[i + 3], g[i + 3], h3)
+        i += 4
+    while i < n:
         hs = 0.0
         for j in range(n):
             hs += H[i, j] * step[j]
-        v += si * (2.0 * g[i] + hs)
+        v = _quad_row(v, step[i], g[i], hs)
+        i += 1
     return v
 
 
 @njit
-def _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose):
+def _quad_row(v, si, gi, hs):
+    """v + one row's part of :func:`_quad` (rows with a zero step add nothing)."""
+    return v if si == 0.0 else v + si * (2.0 * gi + hs)
+
+
+@njit
+def _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose, lw):
     """Refiner._limit_correction: re-solve with the limits a step newly crosses linearised
-    at its end (instead of a rejected step)."""
+    at its end (instead of a rejected step). lw: :func:`lm_solve`'s step work arrays.
+    -> the step to take (``step`` itself or lw's second step array)."""
     perm, lo_t, hi_t, Ap, An, w_limit, w_rest, free = (tabs[17], tabs[18], tabs[19], tabs[20],
                                                          tabs[21], tabs[22], tabs[23], tabs[25])  # fmt: skip
-    th_n = (x[:_NT] + step[:_NT]).reshape(24, 3)
+    A, rhs, st2, th, sv = lw
+    for i in range(_NT):
+        th[i] = x[i] + step[i]
+    th_n = th.reshape(24, 3)
     jac = x.shape[0] > 0  # True, typed bool: a literal True would compile _limit_kernel again
     _c, gl, Hl, act_n, r2 = _limit_kernel(th_n, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, jac)
     any_new = False
@@ -624,8 +696,17 @@ def _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose):
     pen *= w_pose * w_limit
     if pred + pen < 0.5 * pred:
         return step
-    Hc = H.copy()
-    gc = g.copy()
+    # the new limits' terms go into H and g in place, and the entries they change are put
+    # back after the re-solve (H, g stay the normal equations at x: no copy of the system).
+    # They change only the joints' diagonal blocks: the step's factor holds up to the first
+    # free column in one (p0), and is refactored from there (on average ~20 % less work)
+    p0 = free.shape[0]
+    for i in range(free.shape[0]):
+        ji = free[i] // 3 - 1
+        if 0 <= ji < act_n.shape[0] and act_n[ji] and not active[ji]:
+            p0 = i
+            break
+    ns = 0
     for i in range(act_n.shape[0]):
         if not (act_n[i] and not active[i]):
             continue
@@ -634,10 +715,25 @@ def _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose):
             gb = w_pose * (gl[j, r] - w_rest * th_n[j, r])
             for cc in range(3):
                 hb = w_pose * Hl[i, r, cc]
-                Hc[3 * j + r, 3 * j + cc] += hb
+                sv[ns] = H[3 * j + r, 3 * j + cc]
+                ns += 1
+                H[3 * j + r, 3 * j + cc] += hb
                 gb -= hb * step[3 * j + cc]
-            gc[3 * j + r] += gb
-    st2, ok = _lm_step(Hc, gc, lam, max_step, free, x.shape[0])
+            sv[ns] = g[3 * j + r]
+            ns += 1
+            g[3 * j + r] += gb
+    ok = _lm_step(H, g, lam, max_step, free, A, rhs, st2, p0)
+    ns = 0
+    for i in range(act_n.shape[0]):
+        if not (act_n[i] and not active[i]):
+            continue
+        j = i + 1
+        for r in range(3):
+            for cc in range(3):
+                H[3 * j + r, 3 * j + cc] = sv[ns]
+                ns += 1
+            g[3 * j + r] = sv[ns]
+            ns += 1
     return st2 if ok else step
 
 
@@ -662,6 +758,15 @@ def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol, info):
     tabs = a[0]
     free = tabs[25]
     w_pose = a[11]
+    # the steps' work arrays, allocated once per solve instead of in every step: the damped
+    # system (A, rhs), the limit correction's step, end pose and saved H, g entries; the
+    # step, the candidate point
+    m = free.shape[0]
+    lw = (np.empty((m, m)), np.empty(m), np.empty(n), np.empty(_NT),
+          np.empty(12 * tabs[17].shape[0]))  # fmt: skip
+    A, rhs = lw[0], lw[1]
+    step = np.empty(n)
+    xb = np.empty(n)
     want = info and tabs[24]  # the shape information (only when the shape is fitted)
     # one _evaluate call site (LLVM inlines every call site of the large evaluation: three
     # would triple this kernel's compile time): phase 0 = the start, 1 = a candidate step
@@ -682,18 +787,18 @@ def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol, info):
         if phase == 0:
             cost = ce
             c0 = ce
-            active = act_e.copy()
+            active = act_e  # (each evaluation returns a new array: no copy needed)
             _cp2(kp, kp_n)
             _cp2(gj, gj_n)
         elif phase == 1:
             it += 1
             if ce < cost:
                 done = cost - ce < tol * cost
-                x = xe
+                x, xb = xe, x  # the candidate (in xb) becomes x, the old x the next candidate's
                 cost = ce
                 _cp2(kp, kp_n)
                 _cp2(gj, gj_n)
-                active = act_e.copy()
+                active = act_e
                 lam = max(lam / 3.0, 1e-7)
                 acc += 1
                 if done or it >= iters:
@@ -708,16 +813,19 @@ def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol, info):
             lam = min(lam * 8.0, 1e8)
         found = False
         while it < iters:
-            step, ok = _lm_step(H, g, lam, max_step, free, n)
+            ok = _lm_step(H, g, lam, max_step, free, A, rhs, step, 0)
             if not ok:
                 lam *= 10.0
                 it += 1
                 continue
             if tol > 0 and -_quad(H, g, step) < tol * cost:
                 break  # converged: the model predicts less than tol
+            dx = step
             if w_pose > 0:
-                step = _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose)
-            xe = x + step
+                dx = _limit_correction(x, step, H, g, lam, max_step, active, tabs, w_pose, lw)
+            for i in range(n):
+                xb[i] = x[i] + dx[i]
+            xe = xb
             xe[i_s] = max(xe[i_s], 1e-3)
             found = True
             break
@@ -808,7 +916,7 @@ def _schur_info(H, free, nb, prec):
         for i in range(m):
             rhs[i] = H[oth[i], _NT + b]
         if b == 0:
-            z, ok = _cholesky_solve(A, rhs)
+            z, ok = _cholesky_solve(A, rhs, 0)
             if not ok:
                 return np.zeros((nb, nb))
         else:
