@@ -47,6 +47,7 @@ from mocapd.fitting.kinematics import (
     ShapeState,
     _cp1,
     _cp2,
+    _exp_jr_into,
     _fk_pos,
     exp_and_right_jacobian,
 )
@@ -186,31 +187,6 @@ def _eye3(out):
     for r in range(3):
         for c in range(3):
             out[r, c] = 1.0 if r == c else 0.0
-
-
-@njit
-def _exp3(x, y, z, out):
-    """out = exp([x, y, z]x): :func:`~mocapd.fitting.kinematics._exp_jr_kernel`'s rotation
-    (the same operations, so the same numbers) for one rotation vector, without that batched
-    kernel's output arrays."""
-    t2 = x * x + y * y + z * z
-    if t2 < 1e-8:  # t < 1e-4: Taylor
-        h = 0.5 - t2 / 48.0
-        ch = 1.0 - t2 / 8.0
-    else:
-        t = np.sqrt(t2)
-        sh = np.sin(0.5 * t)
-        ch = np.cos(0.5 * t)
-        h = sh / t
-    a = 2.0 * h * ch
-    b = 2.0 * h * h
-    K = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
-    v = (x, y, z)
-    for r in range(3):
-        for s in range(3):
-            k2 = v[r] * v[s] - (t2 if r == s else 0.0)
-            e = 1.0 if r == s else 0.0
-            out[r, s] = e + a * K[r][s] + b * k2
 
 
 @njit
@@ -810,7 +786,7 @@ def _hinge_turn(T, h, w, L, E, Lt):
     """Lt = L exp(tau u): the swing L turned about its rest bone u = T[0] by the hinge twist
     (:func:`_hinge_tau` on :func:`_hinge_prep`'s T, hinge axis h) blended by w; E (3, 3) work."""
     tau = _hinge_tau(T[0], h, T[1], T[2]) * w
-    _exp3(T[0, 0] * tau, T[0, 1] * tau, T[0, 2] * tau, E)
+    _exp_jr_into(T[0, 0] * tau, T[0, 1] * tau, T[0, 2] * tau, E, E, False)
     _mm3(L, E, Lt)
 
 
@@ -922,7 +898,7 @@ def _swing_into(a, b, R, aa):
             f = ang / s
             v0, v1, v2 = cr0 * f, cr1 * f, cr2 * f
     aa[0], aa[1], aa[2] = v0, v1, v2
-    _exp3(v0, v1, v2, R)
+    _exp_jr_into(v0, v1, v2, R, R, False)
 
 
 @njit
@@ -1068,7 +1044,7 @@ def _kama_kernel(x, conf, min_conf, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, f
         _log_into(M, rel)
         for cc in range(3):
             rel[cc] = rel[cc] / split.shape[0]
-        _exp3(rel[0], rel[1], rel[2], Ls)
+        _exp_jr_into(rel[0], rel[1], rel[2], Ls, Ls, False)
         for j in split:
             det[j] = True
     for j in split:

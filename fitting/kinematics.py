@@ -78,30 +78,37 @@ def _exp_jr_kernel(theta, jac):
     R = np.empty((n, 3, 3))
     Jr = np.empty((n if jac else 0, 3, 3))
     for j in range(n):
-        x, y, z = theta[j, 0], theta[j, 1], theta[j, 2]
-        t2 = x * x + y * y + z * z
-        if t2 < 1e-8:  # t < 1e-4: Taylor
-            h = 0.5 - t2 / 48.0
-            ch = 1.0 - t2 / 8.0
-            cc = 1.0 / 6.0 - t2 / 120.0
-        else:
-            t = np.sqrt(t2)
-            sh = np.sin(0.5 * t)
-            ch = np.cos(0.5 * t)
-            h = sh / t
-            cc = (t - 2.0 * sh * ch) / (t2 * t)
-        a = 2.0 * h * ch
-        b = 2.0 * h * h
-        K = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
-        v = (x, y, z)
-        for r in range(3):
-            for s in range(3):
-                k2 = v[r] * v[s] - (t2 if r == s else 0.0)
-                e = 1.0 if r == s else 0.0
-                R[j, r, s] = e + a * K[r][s] + b * k2
-                if jac:
-                    Jr[j, r, s] = e - b * K[r][s] + cc * k2
+        _exp_jr_into(theta[j, 0], theta[j, 1], theta[j, 2], R[j], Jr[j] if jac else R[j], jac)
     return R, Jr
+
+
+@njit
+def _exp_jr_into(x, y, z, R, Jr, jac):
+    """One rotation vector's exp into R (3, 3) and, with ``jac``, its right Jacobian into Jr
+    (without, Jr is not touched: any 3 x 3 may be passed). :func:`_exp_jr_kernel`'s body, and
+    KAMA's single rotations, which have no output arrays to spare."""
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-8:  # t < 1e-4: Taylor
+        h = 0.5 - t2 / 48.0
+        ch = 1.0 - t2 / 8.0
+        cc = 1.0 / 6.0 - t2 / 120.0
+    else:
+        t = np.sqrt(t2)
+        sh = np.sin(0.5 * t)
+        ch = np.cos(0.5 * t)
+        h = sh / t
+        cc = (t - 2.0 * sh * ch) / (t2 * t)
+    a = 2.0 * h * ch
+    b = 2.0 * h * h
+    K = ((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0))
+    v = (x, y, z)
+    for r in range(3):
+        for s in range(3):
+            k2 = v[r] * v[s] - (t2 if r == s else 0.0)
+            e = 1.0 if r == s else 0.0
+            R[r, s] = e + a * K[r][s] + b * k2
+            if jac:
+                Jr[r, s] = e - b * K[r][s] + cc * k2
 
 
 def exp_and_right_jacobian_numpy(theta: np.ndarray, jac: bool = True):
