@@ -430,3 +430,20 @@ def test_a_take_without_frames_leaves_no_file(tmp_path):
     feed(s, _poses(3))
     s.stop(2.0)
     assert [p.name for p in tmp_path.iterdir()] == ["take.npz"]
+
+
+def test_a_long_recovery_does_not_hold_up_a_live_take(tmp_path, monkeypatch):
+    """A big leftover takes seconds to recover: it runs beside the new take, so a live
+    sink's queue does not overflow meanwhile (before, the first frames were dropped)."""
+    real = amass.recover_leftovers
+    monkeypatch.setattr(amass, "recover_leftovers", lambda p: (time.sleep(1.0), real(p))[1])
+    _crashed_take(tmp_path, 20)
+    (s,) = build_sinks([OutputConfig(kind="amass", path="take.npz")], config_dir=tmp_path)
+    s.start()
+    for p in _poses(100, seed=8):  # a camera at 200 fps for half a second, no waiting
+        s.submit(p)
+        time.sleep(0.005)
+    s.stop(3.0)
+    assert s.stats()["drops"] == 0
+    assert np.load(tmp_path / "take-2.npz")["poses"].shape == (100, 72)
+    assert np.load(tmp_path / "take.npz")["poses"].shape == (20, 72)  # recovered before stop returned

@@ -20,7 +20,8 @@ the next name). At close the npz is written from the journal (a temporary file o
 process, then rename) and the journal removed. A journal left by a crash becomes its
 npz when the next AMASS sink opens on the same path (:func:`recover_leftovers`) or
 with ``mocapd recover FILE.npz.partial``; an empty one (a crash before the first
-frame) is removed. A write error (a full disk) keeps the take: the journal is cut back
+frame) is removed. The recovery runs beside the new take (a thread; a closing sink waits
+for it up to ``RECOVERY_WAIT_S``). A write error (a full disk) keeps the take: the journal is cut back
 to its last whole record, the frames stay buffered (up to ``MAX_BUFFERED``; beyond, the
 oldest are counted as ``lost``) and the write is retried every ``FLUSH_S`` (the first
 failure and the recovery logged), in parts of whole records: what fits is kept.
@@ -34,6 +35,7 @@ import json
 import logging
 import math
 import os
+import threading
 import time
 from pathlib import Path
 
@@ -51,6 +53,7 @@ _MAGIC = "mocapd-amass-journal"
 _VERSION = 1
 FLUSH_FRAMES = 30
 FLUSH_S = 1.0
+RECOVERY_WAIT_S = 60.0  # how long a closing sink waits for its leftover recovery
 MAX_BUFFERED = 36_000  # frames held while the disk refuses them (10 min at 60 fps, ~30 MB)
 _TRACKING_BYTES = 16
 _HEADER_MAX = 4096
@@ -381,11 +384,24 @@ class AmassSink(EventSink):
         self.fps, self.gender = cfg.fps, cfg.gender
         self.writer: AmassWriter | None = None
         self._last = (0, 0, 0)  # (frames, skipped, lost) of the last closed take
+        self._recovery: threading.Thread | None = None
 
     def _open(self) -> None:
-        recover_leftovers(self.base)
+        # leftovers of a crash are recovered beside the new take, not before it: a long one
+        # takes seconds, in which a live sink's queue would drop the take's first frames (a
+        # leftover journal reserves its own name, so the new take never takes it)
+        if self._recovery is None or not self._recovery.is_alive():
+            self._recovery = threading.Thread(target=self._recover, name=f"{self.name}-recover", daemon=True)
+            self._recovery.start()
         self.writer = AmassWriter(self.base, self.fps, self.gender)
         self.path = self.writer.path
+
+    def _recover(self) -> None:
+        try:
+            recover_leftovers(self.base)
+        except Exception as e:  # noqa: BLE001 - reported; the journals stay for the next try
+            self._error(e)
+            log.warning("sink %s: recovering earlier takes: %s", self.name, e)
 
     def _handle(self, pose) -> None:
         self.writer.write(pose)
@@ -401,7 +417,11 @@ class AmassSink(EventSink):
         self._last = (w.frames, w.skipped, w.lost)
         if self.path.exists():  # taken while this take ran (another program): beside it
             self.path = w.path = take_path(self.path, reserve=JOURNAL_SUFFIX, self_reserved=w.journal)
-        w.close()
+        try:
+            w.close()
+        finally:
+            if self._recovery is not None:  # (a replay's exit waits for it: the files are whole)
+                self._recovery.join(RECOVERY_WAIT_S)
         if w.frames:
             log.info("AMASS npz %s: %d frames", self.path, w.frames)
         else:
