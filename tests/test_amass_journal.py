@@ -233,7 +233,7 @@ def test_check_config_refuses_two_file_outputs_on_one_path(tmp_path):
 
 def test_lossless_waits_while_the_sink_is_still_opening(tmp_path, monkeypatch):
     real = amass.recover_leftovers
-    monkeypatch.setattr(amass, "recover_leftovers", lambda p: (time.sleep(0.5), real(p))[1])
+    monkeypatch.setattr(amass, "recover_leftovers", lambda p, small=None: (time.sleep(0.5), real(p, small))[1])
     (s,) = build_sinks([OutputConfig(kind="amass", path="slow.npz")], config_dir=tmp_path)
     s.lossless = True
     s._queue_len = 4
@@ -436,7 +436,9 @@ def test_a_long_recovery_does_not_hold_up_a_live_take(tmp_path, monkeypatch):
     """A big leftover takes seconds to recover: it runs beside the new take, so a live
     sink's queue does not overflow meanwhile (before, the first frames were dropped)."""
     real = amass.recover_leftovers
-    monkeypatch.setattr(amass, "recover_leftovers", lambda p: (time.sleep(1.0), real(p))[1])
+    monkeypatch.setattr(amass, "SMALL_JOURNAL_BYTES", 1000)  # the leftover counts as big
+    monkeypatch.setattr(amass, "recover_leftovers",
+                        lambda p, small=None: (time.sleep(0.0 if small else 1.0), real(p, small))[1])  # fmt: skip
     _crashed_take(tmp_path, 20)
     (s,) = build_sinks([OutputConfig(kind="amass", path="take.npz")], config_dir=tmp_path)
     s.start()

@@ -20,8 +20,9 @@ the next name). At close the npz is written from the journal (a temporary file o
 process, then rename) and the journal removed. A journal left by a crash becomes its
 npz when the next AMASS sink opens on the same path (:func:`recover_leftovers`) or
 with ``mocapd recover FILE.npz.partial``; an empty one (a crash before the first
-frame) is removed. The recovery runs beside the new take (a thread; a closing sink waits
-for it up to ``RECOVERY_WAIT_S``). A write error (a full disk) keeps the take: the journal is cut back
+frame) is removed. Journals under ``SMALL_JOURNAL_BYTES`` are recovered before the new take
+opens, longer ones in a thread beside it (a closing sink waits for it up to
+``RECOVERY_WAIT_S``). A write error (a full disk) keeps the take: the journal is cut back
 to its last whole record, the frames stay buffered (up to ``MAX_BUFFERED``; beyond, the
 oldest are counted as ``lost``) and the write is retried every ``FLUSH_S`` (the first
 failure and the recovery logged), in parts of whole records: what fits is kept.
@@ -53,6 +54,7 @@ _MAGIC = "mocapd-amass-journal"
 _VERSION = 1
 FLUSH_FRAMES = 30
 FLUSH_S = 1.0
+SMALL_JOURNAL_BYTES = 1 << 20  # recovered before a new take opens (~1300 frames, ~20 ms)
 RECOVERY_WAIT_S = 60.0  # how long a closing sink waits for its leftover recovery
 MAX_BUFFERED = 36_000  # frames held while the disk refuses them (10 min at 60 fps, ~30 MB)
 _TRACKING_BYTES = 16
@@ -197,10 +199,11 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-def recover_leftovers(path: Path) -> list[Path]:
+def recover_leftovers(path: Path, small: bool | None = None) -> list[Path]:
     """Recover every journal an interrupted take on ``path`` left (``<stem>*<suffix>.partial``
     beside it) that no running sink holds, and remove the temporary npz files of dead
-    processes. -> the npz files written."""
+    processes. ``small`` True: only journals under ``SMALL_JOURNAL_BYTES`` (quick: empty ones,
+    short takes), False: only the others, None: all. -> the npz files written."""
     out = []
     d = path.parent
     if not d.is_dir():
@@ -211,6 +214,12 @@ def recover_leftovers(path: Path) -> list[Path]:
         if pid.isdigit() and not _pid_alive(int(pid)):
             tmp.unlink(missing_ok=True)
     for j in sorted(d.glob(f"{pat}{JOURNAL_SUFFIX}")):
+        if small is not None:
+            try:
+                if (j.stat().st_size < SMALL_JOURNAL_BYTES) != small:
+                    continue
+            except FileNotFoundError:
+                continue
         try:
             p, _why = recover(j)
         except RecordingError as e:
@@ -387,9 +396,11 @@ class AmassSink(EventSink):
         self._recovery: threading.Thread | None = None
 
     def _open(self) -> None:
-        # leftovers of a crash are recovered beside the new take, not before it: a long one
-        # takes seconds, in which a live sink's queue would drop the take's first frames (a
-        # leftover journal reserves its own name, so the new take never takes it)
+        # leftovers of a crash: the small ones (empty ones, short takes) before the new take
+        # opens, so it gets the plain name where an empty leftover held it; the long ones
+        # beside it, as they take seconds, in which a live sink's queue would drop the
+        # take's first frames (a leftover journal reserves its own name meanwhile)
+        recover_leftovers(self.base, small=True)
         if self._recovery is None or not self._recovery.is_alive():
             self._recovery = threading.Thread(target=self._recover, name=f"{self.name}-recover", daemon=True)
             self._recovery.start()
@@ -398,7 +409,7 @@ class AmassSink(EventSink):
 
     def _recover(self) -> None:
         try:
-            recover_leftovers(self.base)
+            recover_leftovers(self.base, small=False)
         except Exception as e:  # noqa: BLE001 - reported; the journals stay for the next try
             self._error(e)
             log.warning("sink %s: recovering earlier takes: %s", self.name, e)
