@@ -337,10 +337,13 @@ def test_a_crash_after_the_npz_is_in_place_does_not_duplicate_it(tmp_path):
 def test_a_dead_process_temporary_file_is_removed(tmp_path):
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True).stdout.strip()  # fmt: skip
-    (tmp_path / f"take.npz.{dead}.tmp").write_bytes(b"half an npz")
-    (tmp_path / f"take.npz.{os.getpid()}.tmp").write_bytes(b"ours, being written")
+    h = amass._HOST
+    (tmp_path / f"take.npz.{h}.{dead}.tmp").write_bytes(b"half an npz")
+    (tmp_path / f"take.npz.{h}.{os.getpid()}.tmp").write_bytes(b"ours, being written")
+    (tmp_path / f"take.npz.other-box.{dead}.tmp").write_bytes(b"another host's, being written")
     amass.recover_leftovers(tmp_path / "take.npz")
-    assert sorted(p.name for p in tmp_path.iterdir()) == [f"take.npz.{os.getpid()}.tmp"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [f"take.npz.{h}.{os.getpid()}.tmp", f"take.npz.other-box.{dead}.tmp"])
 
 
 def test_a_disk_with_little_room_takes_what_fits_and_is_retried_slowly(tmp_path, monkeypatch, caplog):

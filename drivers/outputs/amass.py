@@ -36,6 +36,8 @@ import json
 import logging
 import math
 import os
+import re
+import socket
 import threading
 import time
 from pathlib import Path
@@ -59,6 +61,9 @@ RECOVERY_WAIT_S = 60.0  # how long a closing sink waits for its leftover recover
 MAX_BUFFERED = 36_000  # frames held while the disk refuses them (10 min at 60 fps, ~30 MB)
 _TRACKING_BYTES = 16
 _HEADER_MAX = 4096
+# this host in temporary file names (dots would split the name): a dead pid is only
+# meaningful on the host (and pid namespace: a container has its own hostname) that wrote it
+_HOST = re.sub(r"[^A-Za-z0-9-]", "-", socket.gethostname()) or "host"
 
 
 def journal_of(path: Path) -> Path:
@@ -84,7 +89,7 @@ def _write_npz(path: Path, rec: np.ndarray, fps: float | None, gender: str, n_be
     this process beside it, then rename)."""
     T = len(rec)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp = path.with_name(f"{path.name}.{_HOST}.{os.getpid()}.tmp")
     betas = rec["betas"].reshape(T, n_betas)
     try:
         with open(tmp, "wb") as f:
@@ -189,6 +194,13 @@ def recover(journal: Path) -> tuple[Path | None, str]:
     return dest, ""
 
 
+def _writer_gone(tmp: Path) -> bool:
+    """``<take>.npz.<host>.<pid>.tmp`` was written by a process of this host that is gone
+    (a pid of another host, another container or an NFS client, tells nothing here)."""
+    parts = tmp.name[: -len(".tmp")].rsplit(".", 2)
+    return len(parts) == 3 and parts[1] == _HOST and parts[2].isdigit() and not _pid_alive(int(parts[2]))
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -210,8 +222,7 @@ def recover_leftovers(path: Path, small: bool | None = None) -> list[Path]:
         return out
     pat = f"{glob.escape(path.stem)}*{glob.escape(path.suffix)}"
     for tmp in d.glob(f"{pat}.*.tmp"):
-        pid = tmp.name[: -len(".tmp")].rsplit(".", 1)[-1]
-        if pid.isdigit() and not _pid_alive(int(pid)):
+        if _writer_gone(tmp):
             tmp.unlink(missing_ok=True)
     for j in sorted(d.glob(f"{pat}{JOURNAL_SUFFIX}")):
         if small is not None:
