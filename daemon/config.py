@@ -190,6 +190,16 @@ class ChannelConfig(Section):
         return self
 
 
+FILE_OUTPUT_KINDS = ("bvh", "amass")
+
+
+def output_file(o: OutputConfig, config_dir: str | Path | None) -> Path:
+    """The file a bvh/amass output writes (its first take's name): ``path``, relative to
+    ``config_dir`` (:meth:`Config.outputs_dir`) when it is not absolute."""
+    p = Path(o.path).expanduser()
+    return p if p.is_absolute() or config_dir is None else Path(config_dir) / p
+
+
 class OutputConfig(Section):
     """One sink (``[[outputs]]``); which keys apply depends on ``kind`` (:data:`OUTPUT_KEYS`:
     a config file that gives another kind's key is refused at load).
@@ -412,6 +422,17 @@ class Config(Section):
 
     # set by load_config: where the file was (relative paths resolve against it)
     source: Annotated[str | None, Field(exclude=True)] = None
+
+    def outputs_dir(self) -> Path:
+        """The folder relative ``[[outputs]]`` paths (file sinks, DBC files) are taken from:
+        the config file's, else the working directory (what the pipeline builds its sinks
+        with)."""
+        return Path(self.source).resolve().parent if self.source else Path.cwd()
+
+    def file_outputs(self) -> list[tuple[int, OutputConfig, Path]]:
+        """(index, output, the file it writes) of each enabled bvh/amass output."""
+        return [(i, o, output_file(o, self.outputs_dir())) for i, o in enumerate(self.outputs)
+                if o.enabled and o.kind in FILE_OUTPUT_KINDS and o.path]  # fmt: skip
 
     def resolve_path(self, p: str | None) -> Path | None:
         """A path from the config, relative to the config file's folder; for the shipped
@@ -750,9 +771,9 @@ def _check_file_outputs(data: dict, base: Config, probs: _Problems) -> None:
     seen: dict[Path, int] = {}
     for i, raw in enumerate(_entries(data, "outputs")):
         o = _valid(OutputConfig, raw)
-        if o is None or not o.enabled or o.kind not in ("bvh", "amass") or not o.path:
+        if o is None or not o.enabled or o.kind not in FILE_OUTPUT_KINDS or not o.path:
             continue
-        p = _resolve(base, o.path).resolve()
+        p = output_file(o, base.outputs_dir()).resolve()
         if p in seen:
             probs.add(("outputs", i, "path"), f"{p} is also outputs[{seen[p]}].path: two file outputs "
                       "cannot write one take (give each its own path)")  # fmt: skip

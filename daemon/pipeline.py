@@ -750,8 +750,7 @@ class Pipeline:
                 self._grouper = None
             if self._grouper is None:
                 self._grouper = self.comp.make_grouper(*args)
-        self._sinks = list(self.comp.build_sinks([o for o in c.outputs if o.enabled],
-                                                 Path(c.source).resolve().parent if c.source else Path.cwd()))
+        self._sinks = list(self.comp.build_sinks([o for o in c.outputs if o.enabled], c.outputs_dir()))
         for s in self._sinks:  # replay --fast: the file sinks keep every pose (submit waits)
             s.lossless = self.lossless
         self._fanout = self.comp.make_fanout(self._sinks)

@@ -431,12 +431,8 @@ def format_table(rows: list[tuple[str, str]]) -> str:
 def _check_not_a_file_output(cfg, outs: dict) -> None:
     """``--out-poses``/``--out-recording`` must not be the file of an enabled bvh or amass
     output of the config (the last writer would replace the other's take)."""
-    base = Path(cfg.source).resolve().parent if cfg.source else Path.cwd()
-    for i, o in enumerate(cfg.outputs):
-        if not o.enabled or o.kind not in ("bvh", "amass") or not o.path:
-            continue
-        p = Path(o.path).expanduser()
-        p = (p if p.is_absolute() else base / p).resolve()
+    for i, o, p in cfg.file_outputs():
+        p = p.resolve()
         for flag, out in outs.items():
             if out and Path(out).expanduser().resolve() == p:
                 raise ConfigError(f"{flag} {out} is the file of outputs[{i}] ({o.kind}): give one of them "

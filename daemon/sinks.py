@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mocapd.daemon.config import FILE_OUTPUT_KINDS, output_file
 from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, SafetyError
 from mocapd.drivers.outputs.safety import EstopLatch, SafetyLayer, check_wire
 from mocapd.fitting.types import BodyPose
@@ -437,10 +438,8 @@ def build_sink(cfg, config_dir: str | Path | None = None) -> Sink:
         from mocapd.drivers.outputs.websocket import WebSocketSink
 
         return WebSocketSink(cfg)
-    if k in ("bvh", "amass"):
-        p = Path(cfg.path).expanduser()
-        if not p.is_absolute() and config_dir is not None:
-            p = Path(config_dir) / p
+    if k in FILE_OUTPUT_KINDS:
+        p = output_file(cfg, config_dir)
         if k == "bvh":
             from mocapd.drivers.outputs.bvh import BvhSink
 
