@@ -301,15 +301,6 @@ def _kabsch3_into(a, b, w, R, W):
     return rank
 
 
-@njit
-def _kabsch3(a, b, w):
-    """:func:`_kabsch3_into` with its own output and work space: -> (R, rank) (a single
-    call, as in the tests)."""
-    R = np.empty((3, 3))
-    rank = _kabsch3_into(a, b, w, R, np.empty((4, 3, 3)))
-    return R, rank
-
-
 def kabsch(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, int]:
     """Weighted Kabsch: rotation R minimising sum_i w_i |R (a_i - a_c) - (b_i - b_c)|^2.
 
@@ -930,14 +921,6 @@ def _log_into(R, out):
     f = ang / nn
     for i in range(3):
         out[i] *= f
-
-
-@njit
-def _log_one(R):
-    """:func:`_log_into` with its own output: -> (3,) (a single call, as in the tests)."""
-    out = np.empty(3)
-    _log_into(R, out)
-    return out
 
 
 @njit

@@ -173,7 +173,7 @@ def test_fused_kama_matches_reference(toy, refs):
 
 
 def test_log_near_pi_matches_rotations():
-    from mocapd.fitting.kama import _log_one
+    from mocapd.fitting.kama import _log_into
     from mocapd.fitting.rotations import rotmat_to_rotvec
 
     rng = np.random.default_rng(3)
@@ -182,7 +182,8 @@ def test_log_near_pi_matches_rotations():
         n /= np.linalg.norm(n)
         for ang in (np.pi - 1e-4, np.pi - 5e-4, np.pi, 0.3):
             R = rotvec_to_rotmat(n * ang)
-            a = _log_one(R)
+            a = np.empty(3)
+            _log_into(R, a)
             np.testing.assert_allclose(rotvec_to_rotmat(a), R, atol=1e-9)
             b = rotmat_to_rotvec(R)
             if ang < np.pi:
@@ -209,7 +210,7 @@ def test_shape_information_matches_reference(refs):
 
 
 def test_jacobi_kabsch_matches_lapack_kabsch():
-    from mocapd.fitting.kama import _kabsch3, kabsch
+    from mocapd.fitting.kama import _kabsch3_into, kabsch
     from mocapd.fitting.rotations import rotvec_to_rotmat
 
     rng = np.random.default_rng(9)
@@ -224,7 +225,8 @@ def test_jacobi_kabsch_matches_lapack_kabsch():
         b = a @ R0.T + rng.normal(size=3) + rng.normal(scale=0.01 * (i % 3), size=(n, 3))
         w = rng.uniform(0.0, 1.0, n) * (rng.uniform(size=n) > 0.2)
         R1, r1 = kabsch(a, b, w)
-        R2, r2 = _kabsch3(a, b, w)
+        R2 = np.empty((3, 3))
+        r2 = _kabsch3_into(a, b, w, R2, np.empty((4, 3, 3)))
         assert r1 == r2, i
         if r1 >= 2:
             np.testing.assert_allclose(R2, R1, atol=1e-9, err_msg=str(i))
