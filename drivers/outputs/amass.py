@@ -270,17 +270,16 @@ class AmassWriter:
         self.frames = 0
         self.skipped = 0
         self.lost = 0
-        self._dtype: np.dtype | None = None
-        self._n_betas = 10
+        self._n_betas = 10  # (the first frame's; the record layout follows from it)
+        self._dtype = _record_dtype(self._n_betas)
+        self._started = False  # a frame has come: its betas fixed the layout
         self._buf: list[tuple] = []
         self._good = 0  # journal bytes known whole
         self._flushed_at = time.monotonic()
         self._failing = False  # the last append was refused (retried every FLUSH_S)
 
-    def _header(self, n_betas: int) -> None:
-        self._n_betas = n_betas
-        self._dtype = _record_dtype(n_betas)
-        head = {"magic": _MAGIC, "version": _VERSION, "n_betas": n_betas, "fps": self.fps,
+    def _header(self) -> None:
+        head = {"magic": _MAGIC, "version": _VERSION, "n_betas": self._n_betas, "fps": self.fps,
                 "gender": self.gender, "npz": self.path.name}  # fmt: skip
         line = (json.dumps(head) + "\n").encode()
         if len(line) > _HEADER_MAX:
@@ -313,7 +312,8 @@ class AmassWriter:
             return False
         aa, _, tr = to_yup(pose)
         betas = np.asarray(pose.betas, dtype=np.float64).ravel()
-        if self._dtype is None:
+        if not self._started:
+            self._started = True
             self._n_betas, self._dtype = betas.size, _record_dtype(betas.size)
         if betas.size != self._n_betas:
             raise RecordingError(f"{self.path}: {betas.size} betas in a take of {self._n_betas}")
@@ -345,7 +345,7 @@ class AmassWriter:
         self._flushed_at = time.monotonic()
         try:
             if self._good == 0:
-                self._header(self._n_betas)
+                self._header()
             while self._buf:
                 part = self._buf[:FLUSH_FRAMES]
                 self._append(np.array(part, dtype=self._dtype).tobytes())
