@@ -287,11 +287,53 @@ def test_bvh_header_is_valid_after_each_flush(tmp_path):
 
     w = BvhWriter(tmp_path / "x.bvh", fps=100, settle=2)
     for k in range(3):
-        w.write(make_pose(t_ns=k))
+        w.write(make_pose(t_ns=k * 10_000_000))
     w.flush()  # e.g. a crash now: the file is already complete
     joints, ft, rows = parse_bvh((tmp_path / "x.bvh").read_text())
     assert len(rows) == 3 and ft == pytest.approx(0.01)
     w.close()
+
+
+def test_bvh_frames_are_on_a_uniform_time_grid(tmp_path):
+    """A live pipeline drops frames: BVH frames are evenly spaced, so a gap's slots are
+    interpolated (not squeezed together) and a pose rate above ``fps`` is thinned."""
+    from mocapd.drivers.outputs.bvh import BvhWriter
+
+    rng = np.random.default_rng(3)
+    dt = 16_666_667
+    keep = [k for k in range(60) if k not in (31, 32, 33, 40, 50, 51)]  # dropped by the pipeline
+    A = {k: random_pose_aa(rng, 0.4) for k in keep}
+    poses = {k: make_pose(A[k], trans=(0.01 * k, 0.9, 0.0), t_ns=1_000 + k * dt + (k % 3) * 900_000) for k in keep}
+    w = BvhWriter(tmp_path / "g.bvh", settle=10)
+    for k in keep:
+        w.write(poses[k])
+    w.close()
+    joints, ft, rows = parse_bvh((tmp_path / "g.bvh").read_text())
+    assert ft == pytest.approx(1 / 60, rel=1e-3) and len(rows) == 60
+    assert w.filled == 6 and w.merged == 0
+    for k in keep:  # every pose at its own slot
+        got = bvh_fk(joints, rows[k])
+        np.testing.assert_allclose(got["pelvis"], poses[k].joints_m[0], atol=2e-5)
+        np.testing.assert_allclose(got["head"], poses[k].joints_m[15], atol=2e-5)
+    # a filled slot lies between its neighbours: the root on the line, rotations on the arc
+    np.testing.assert_allclose(rows[32][:3], (np.array(rows[30][:3]) + rows[34][:3]) / 2, atol=1e-5)
+    R30, R32, R34 = (Rotation.from_euler("ZXY", rows[i][3:6], degrees=True) for i in (30, 32, 34))
+    assert (R30.inv() * R32).magnitude() == pytest.approx((R32.inv() * R34).magnitude(), abs=1e-4)
+    # fps below the pose rate: one pose per slot, the others left out
+    w = BvhWriter(tmp_path / "h.bvh", fps=30, settle=10)
+    for k in keep:
+        w.write(poses[k])
+    w.close()
+    _, ft, rows = parse_bvh((tmp_path / "h.bvh").read_text())
+    span_s = (poses[59].timestamp_ns - poses[0].timestamp_ns) * 1e-9
+    assert ft == pytest.approx(1 / 30) and len(rows) == round(span_s * 30) + 1
+    assert w.merged > 20 and (len(rows) - w.filled) + w.merged == len(keep)  # each pose: its slot, or left out
+    # a long silence is not filled: the grid restarts at the next pose
+    w = BvhWriter(tmp_path / "s.bvh", fps=10, settle=2)
+    for t in (0, 100_000_000, 200_000_000, 60_000_000_000, 60_100_000_000):
+        w.write(make_pose(t_ns=t))
+    w.close()
+    assert len(parse_bvh((tmp_path / "s.bvh").read_text())[2]) == 5 and w.filled == 0
 
 
 # --------------------------------------------------------------------- AMASS
@@ -409,7 +451,7 @@ def test_bvh_skeleton_is_the_settled_shape(tmp_path):
 
     rng = np.random.default_rng(8)
     w = BvhWriter(tmp_path / "s.bvh", fps=60, settle=5)
-    poses = [make_pose(random_pose_aa(rng), scale=0.8 if k < 2 else 1.0, t_ns=k) for k in range(12)]
+    poses = [make_pose(random_pose_aa(rng), scale=0.8 if k < 2 else 1.0, t_ns=k * 16_666_667) for k in range(12)]
     for p in poses:
         w.write(p)
     w.close()

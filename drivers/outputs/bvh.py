@@ -9,9 +9,10 @@ Yrotation``; a joint's local rotation is R = Rz(a) @ Rx(b) @ Ry(c) (intrinsic
 ZXY, angles in degrees, as BVH readers apply them). The root position is the
 posed pelvis position, the root OFFSET is 0.
 
-Written as it goes (after the first 30 frames): the header's ``Frames:`` and
-``Frame Time:`` fields are fixed-width and patched on every flush, so a crash
-leaves a readable file.
+Frames are evenly spaced: each pose goes to the slot of a fixed time grid nearest its
+timestamp, the slots of a gap interpolated (:class:`BvhWriter`). Written as it goes (after
+the first 30 frames): the header's ``Frames:`` field is fixed-width and patched on every
+flush, so a crash leaves a readable file.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ log = logging.getLogger(__name__)
 ORDER = "zxy"
 _FRAMES_W = 10
 END_SITE_M = 0.05
+MAX_FILL_S = 10.0  # a longer gap between poses restarts the time grid instead of being filled
 
 
 def hierarchy(offsets_m: np.ndarray) -> str:
@@ -103,22 +105,37 @@ class BvhWriter:
     come. Rotations and the root trajectory are exact in every frame; if the
     fit's scale or shape keeps changing after that, joint positions differ
     from the fit by exactly that change.
+
+    BVH frames are evenly spaced (``Frame Time``), poses are not: a live
+    pipeline drops frames it cannot fit in time. So every pose goes to the
+    slot of a fixed time grid nearest its timestamp: spacing ``1 / fps``, or
+    without ``fps`` the median interval of the first ``settle`` poses. Slots
+    a gap skipped are filled by interpolating between the poses around it
+    (``filled``); a pose that falls in an already written slot is left out
+    (``merged``: a pose rate above ``fps``); a silence longer than
+    :data:`MAX_FILL_S` is not filled: the grid restarts at the next pose.
     """
 
     def __init__(self, path: str | Path, fps: float | None = None, settle: int = 30) -> None:
         self.path = Path(path)
         self.fps = fps
         self.settle = max(1, int(settle))
-        self.frames = 0
-        self.skipped = 0
+        self.frames = 0  # frames in the file
+        self.skipped = 0  # non-finite poses
+        self.filled = 0  # slots of a gap, interpolated
+        self.merged = 0  # poses in a slot already written
         self._f = None
-        self._t: list[int] = []
-        self._pending: list[tuple[np.ndarray, np.ndarray]] = []  # (pose_aa, joints) held until the skeleton is set
+        self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # (t_ns, pose_aa, joints) until the skeleton is set
         self._offsets: list[np.ndarray] = []
-        self._frames_at = self._time_at = 0
+        self._frames_at = 0
+        self._dt = 1.0 / 30.0  # the grid's spacing (s), fixed when the file starts
+        self._t0 = 0  # the grid's origin (ns)
+        self._slot = -1  # the last slot written
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # (quaternions (24, 4), root) of that slot
 
     def _start(self) -> None:
         off = np.median(np.array(self._offsets), axis=0)
+        self._dt = self._grid_spacing()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self._f = open(self.path, "w+", encoding="ascii", newline="\n")  # noqa: SIM115 - kept open
@@ -128,37 +145,63 @@ class BvhWriter:
         self._f.write("MOTION\n")
         self._frames_at = self._f.tell() + len("Frames: ")
         self._f.write(f"Frames: {0:0{_FRAMES_W}d}\n")
-        self._time_at = self._f.tell() + len("Frame Time: ")
-        self._f.write(f"Frame Time: {self._frame_time():12.8f}\n")
-        for aa, J in self._pending:
-            self._f.write(motion_line(aa, J[0]))
+        self._f.write(f"Frame Time: {self._dt:12.8f}\n")
+        for t, aa, J in self._pending:
+            self._emit(t, aa, J[0])
         self._pending.clear()
 
-    def _frame_time(self) -> float:
+    def _grid_spacing(self) -> float:
         if self.fps:
             return 1.0 / self.fps
-        if len(self._t) >= 2:
-            d = np.diff(np.array(self._t, dtype=np.float64)) * 1e-9
+        if len(self._pending) >= 2:
+            t = np.array([t for t, _, _ in self._pending], dtype=np.float64) * 1e-9
+            d = np.diff(t)
             d = d[d > 0]
             if len(d):
-                return float(np.median(d))
+                # the median interval counts the window's slots (a dropped frame is two of
+                # them); its span over that count is the spacing, free of the jitter's bias
+                n = round((t[-1] - t[0]) / float(np.median(d)))
+                return (t[-1] - t[0]) / n if n >= 1 else float(np.median(d))
         return 1.0 / 30.0
+
+    def _emit(self, t_ns: int, aa: np.ndarray, root: np.ndarray) -> None:
+        """Write the pose at its grid slot, the slots of a gap before it interpolated."""
+        q = rot.rotvec_to_quat(aa)
+        if self._last is None:
+            self._t0, k = t_ns, 0
+        else:
+            k = round((t_ns - self._t0) * 1e-9 / self._dt)
+            if k <= self._slot:
+                self.merged += 1
+                return
+            if (k - self._slot - 1) * self._dt > MAX_FILL_S:  # a long silence: not filled
+                k = self._slot + 1
+                self._t0 = t_ns - round(k * self._dt * 1e9)
+            q0, r0 = self._last
+            n = k - self._slot
+            for m in range(1, n):
+                w = m / n
+                self._f.write(motion_line(rot.quat_to_rotvec(rot.quat_nlerp(q0, q, w)), (1 - w) * r0 + w * root))
+                self.filled += 1
+                self.frames += 1
+        self._f.write(motion_line(aa, root))
+        self.frames += 1
+        self._slot = k
+        self._last = (q, np.array(root, dtype=np.float64))
 
     def write(self, pose) -> bool:
         if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
             self.skipped += 1
             return False
         aa, J, _ = to_yup(pose)
+        t = int(pose.timestamp_ns)
         if self._f is None:
             self._offsets.append(rest_offsets(aa, J, pose.scale) * pose.scale)
-            self._pending.append((aa, J))
+            self._pending.append((t, aa, J))
             if len(self._pending) >= self.settle:
                 self._start()
         else:
-            self._f.write(motion_line(aa, J[0]))
-        self.frames += 1
-        if len(self._t) < 1000:
-            self._t.append(int(pose.timestamp_ns))
+            self._emit(t, aa, J[0])
         return True
 
     def flush(self) -> None:
@@ -167,8 +210,6 @@ class BvhWriter:
         end = self._f.tell()
         self._f.seek(self._frames_at)
         self._f.write(f"{self.frames:0{_FRAMES_W}d}")
-        self._f.seek(self._time_at)
-        self._f.write(f"{self._frame_time():12.8f}")
         self._f.seek(end)
         self._f.flush()
         os.fsync(self._f.fileno())
@@ -218,4 +259,4 @@ class BvhSink(EventSink):
     def stats(self) -> dict:
         w = self.writer
         return {**super().stats(), "frames": w.frames if w else 0, "skipped_nonfinite": w.skipped if w else 0,
-                "path": str(self.path)}
+                "filled": w.filled if w else 0, "merged": w.merged if w else 0, "path": str(self.path)}
