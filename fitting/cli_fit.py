@@ -198,9 +198,10 @@ def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
     opposite directions) are averaged, then one Gauss-Seidel sweep refits every frame with
     the pull ``2 w_temporal |theta_t - m_t|^2`` towards its neighbours' midpoint ``m_t``
     (the two pulls of the energy in one; at the ends the one neighbour's pull plus a
-    proximal pull to the frame's current estimate). A frame with too few keypoints gets its
-    neighbours' midpoint: gaps are bridged, not held; before the first and after the last
-    seen frame it gets the nearest seen pose. Without the sweep (KAMA only, ``w_temporal =
+    proximal pull to the frame's current estimate). A frame with too few keypoints has no
+    data term: it is interpolated between the seen frames around it, both for the sweep's
+    start and after it (:func:`_bridge`): gaps are bridged, not held; before the first and
+    after the last seen frame it gets the nearest seen pose. Without the sweep (KAMA only, ``w_temporal =
     0``, fewer than two frames seen) the causal pass's poses are kept and its lost frames
     bridged the same way (:func:`_bridge`). ``tracking`` is the forward pass's (``lost``,
     ``reacquired`` as the live fit would say). ``smooth`` off: the causal streaming pass
@@ -214,10 +215,15 @@ def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
     seen = np.flatnonzero(out["tracking"] != "lost")
     if smooth and seen.size >= 2 and cfg.iters > 0 and cfg.w_temporal > 0:
         back = _run(data, body, cfg, betas, order=range(T - 1, -1, -1))
-        # before the first seen frame the forward pass has nothing to hold but the rest pose,
-        # after the last one the backward pass: there the other pass's hold is the estimate
-        est = [_state(back, t) if t < seen[0] else _state(out, t) if t > seen[-1]
-               else _mean_state(_state(out, t), _state(back, t)) for t in range(T)]  # fmt: skip
+        # the seen frames: the two passes' mean; the lost ones (where each pass only holds a
+        # pose) interpolated between the seen frames around them, the nearest seen frame's
+        # before the first and after the last
+        mean = {"poses": np.zeros((T, 72)), "trans": np.zeros((T, 3)), "scale": np.zeros(T)}
+        for t in seen:
+            m = _mean_state(_state(out, t), _state(back, t))
+            mean["poses"][t], mean["trans"][t], mean["scale"][t] = m.theta.ravel(), m.trans, m.scale
+        _interpolate_lost(mean, seen)
+        est = [_state(mean, t) for t in range(T)]
 
         def target(t: int) -> FitState:
             # est[t - 1] is already this sweep's refit (Gauss-Seidel)
@@ -228,6 +234,10 @@ def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
         tracking = out["tracking"]
         out = _run(data, body, cfg2, betas, target=target, done=est)
         out["tracking"] = tracking  # a prior every frame: the sweep cannot tell a reacquisition
+        # a lost frame has no data term: its part of the energy is minimised by the
+        # interpolation between the seen frames around it, as the sweep left them (the sweep
+        # gave it its neighbours' midpoint from one side already swept, one side not)
+        _bridge(out, seen, body, betas)
     elif smooth and seen.size:
         _bridge(out, seen, body, betas)
     out.pop("shapes")
@@ -240,10 +250,19 @@ def _bridge(out: dict, seen: np.ndarray, body, betas) -> None:
     frames around it (per joint rotations along the shorter arc, translation and scale
     linearly), the nearest seen frame before the first and after the last; its keypoints
     recomputed."""
-    T = out["poses"].shape[0]
-    lost = np.setdiff1d(np.arange(T), seen)
+    lost = _interpolate_lost(out, seen)
     if lost.size == 0:
         return
+    b = None if betas is None else np.asarray(betas, dtype=np.float64)
+    out["kp3d_fit"][lost] = body.keypoints(out["poses"][lost], b, out["trans"][lost], out["scale"][lost])
+
+
+def _interpolate_lost(out: dict, seen: np.ndarray) -> np.ndarray:
+    """In place in ``out``'s ``poses`` (T, 72), ``trans`` and ``scale``: each frame not in
+    ``seen`` interpolated between the seen frames around it (as :func:`_bridge`); -> those
+    frames' indices."""
+    T = out["poses"].shape[0]
+    lost = np.setdiff1d(np.arange(T), seen)
     for t in lost:
         k = int(np.searchsorted(seen, t))
         p, n = seen[max(k - 1, 0)], seen[min(k, seen.size - 1)]
@@ -253,8 +272,7 @@ def _bridge(out: dict, seen: np.ndarray, body, betas) -> None:
         out["poses"][t] = quat_to_rotvec(q).ravel()
         out["trans"][t] = (1 - a) * out["trans"][p] + a * out["trans"][n]
         out["scale"][t] = (1 - a) * out["scale"][p] + a * out["scale"][n]
-    b = None if betas is None else np.asarray(betas, dtype=np.float64)
-    out["kp3d_fit"][lost] = body.keypoints(out["poses"][lost], b, out["trans"][lost], out["scale"][lost])
+    return lost
 
 
 def _state(out: dict, t: int) -> FitState:

@@ -307,7 +307,7 @@ def test_smoothing_removes_the_causal_lag(seed):
 
 
 def test_smoothing_bridges_gaps_and_keeps_the_ends(tmp_path, body_file):
-    """Frames without keypoints: inside the sequence they get their neighbours' midpoint (the
+    """Frames without keypoints: inside the sequence they are interpolated between the seen frames (the
     gap is bridged, not held), before the first / after the last seen frame the nearest seen
     pose (not the rest pose at the origin); ``--no-smooth`` is the causal pass alone."""
     body, th, trans, kp, _ = _motion_keypoints(16, 1, 0.0)
@@ -331,6 +331,40 @@ def test_smoothing_bridges_gaps_and_keeps_the_ends(tmp_path, body_file):
     ok = conf > 0
     for a in (z, r):
         assert np.linalg.norm(a["kp3d_fit"] - kp, axis=-1)[ok].mean() < 0.005
+
+
+def test_smoothing_interpolates_a_gap_of_a_walking_person():
+    """A person walking at constant speed, a 5- and a 20-frame gap: with the sweep the gap's
+    frames lie on the line between the seen frames around it (they have no data term), no
+    pose held through the gap and no jump at its ends (before, every gap frame started at the
+    two passes' mean hold and the one sweep only relaxed the gap's ends: x stayed put, then
+    jumped 0.18 m twice)."""
+    body = make_toy_body()
+    T = 60
+    a = sample_limited_poses(1, np.random.default_rng(1), frac=0.3, twist=False)[0]
+    th = np.repeat(a[None], T, 0)
+    th[:, 0] = [np.pi, 0.0, 0.0]
+    trans = np.stack([np.linspace(-1, 1, T), np.full(T, 0.9), np.full(T, 3.5)], -1)
+    truth = body.keypoints(th.reshape(T, 72), None, trans)
+    kp = truth.copy()
+    conf = np.ones((T, 26))
+    gaps = (range(10, 15), range(25, 45))
+    for g in gaps:
+        conf[g] = 0.0
+        kp[g] = np.nan  # as mocapd keypoints writes frames without a person
+    out = fit_sequence({"kp3d": np.nan_to_num(kp), "conf": conf}, body, FittingConfig(fit_shape=False))
+    step = trans[1, 0] - trans[0, 0]
+    assert np.allclose(np.diff(out["trans"][:, 0]), step, atol=0.003)  # no hold, no jump
+    np.testing.assert_allclose(out["trans"], trans, atol=0.003)
+    for g in gaps:
+        p, n = g[0] - 1, g[-1] + 1
+        w = ((np.arange(p, n + 1) - p) / (n - p))[:, None]
+        np.testing.assert_allclose(out["trans"][p:n + 1], (1 - w) * out["trans"][p] + w * out["trans"][n],
+                                   atol=1e-9)  # fmt: skip
+        # the pose too: the gap's keypoints where the person's were
+        assert np.linalg.norm(out["kp3d_fit"][g] - truth[g], axis=-1).max() < 0.005
+    again = body.keypoints(out["poses"], out["betas"], out["trans"], out["scale"])
+    np.testing.assert_allclose(out["kp3d_fit"], again, atol=1e-9)
 
 
 @pytest.mark.parametrize("extra", [["--iters", "0"], ["--config", "w_temporal_0"], ["one seen frame"]])
