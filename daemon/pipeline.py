@@ -47,6 +47,7 @@ from mocapd.daemon.config import CameraConfig, Config
 from mocapd.daemon.errors import DeviceError, MocapError
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
+from mocapd.fitting import rotations as rot
 from mocapd.fitting.filters import JumpGate, OneEuroFilter, TrackingState
 from mocapd.fitting.types import HALPE_INDEX, N_KP, BodyPose, Keypoints2p5D, Keypoints3D
 
@@ -627,6 +628,7 @@ class Pipeline:
         fc = cfg.filter
         self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
+        self._pose_filter_aa: np.ndarray | None = None  # (24, 3) the filter's last input
         self._jump_gate = JumpGate(fc.max_jump_m, fc.max_speed_mps, fc.jump_hold_frames) if fc.max_jump_m > 0 else None
         self._jump_frame: str | None = None
         self._jumps = 0  # keypoints held out by the jump gate
@@ -1140,6 +1142,7 @@ class Pipeline:
                 if self.tracking.state == "lost":
                     self.fitter.reset()
                     self._pose_filter.reset()
+                    self._pose_filter_aa = None
                 try:
                     pose = self.fitter.fit(kp3d, self._fit_cameras(kp3d) or None)
                 except Exception as e:
@@ -1147,6 +1150,10 @@ class Pipeline:
                     pose = None
                 if pose is not None and not (pose.is_finite() and np.isfinite(pose.joints_m).all()):
                     log.warning("fitting: non-finite pose dropped")
+                    pose = None
+                if pose is not None and pose.tracking == "lost":
+                    # too few keypoints for the fitter itself (min_tracked_keypoints may be
+                    # below its minimum): its held pose is no new observation
                     pose = None
             t1 = time.perf_counter()
             self.metrics.stage("fitting", t1 - t0)
@@ -1201,10 +1208,18 @@ class Pipeline:
             _stage_error("on_result", e)
 
     def _filter_pose(self, pose: BodyPose) -> BodyPose:
-        vec = np.concatenate([pose.pose_aa.ravel(), pose.trans_m, [pose.scale]])
         if pose.frame != getattr(self, "_pose_filter_frame", None):
             self._pose_filter.reset()
+            self._pose_filter_aa = None
             self._pose_filter_frame = pose.frame
+        aa = np.asarray(pose.pose_aa, dtype=np.float64).reshape(24, 3)
+        if self._pose_filter_aa is not None:
+            # the same rotations, nearest the last input: a root near pi (an upright person
+            # in a camera frame) whose estimate flips between the axis a and -a (a fit from
+            # KAMA after a warm one) would otherwise be filtered through a wrong rotation
+            aa = rot.rotvec_nearest(aa, self._pose_filter_aa)
+        self._pose_filter_aa = aa
+        vec = np.concatenate([aa.ravel(), pose.trans_m, [pose.scale]])
         f = self._pose_filter(vec, pose.timestamp_ns)
         aa, trans, scale = f[:72].reshape(24, 3), f[72:75], float(f[75])
         body = self._body

@@ -177,6 +177,21 @@ def rotmat_to_rotvec(R) -> np.ndarray:
     return quat_to_rotvec(rotmat_to_quat(R))
 
 
+def rotvec_nearest(aa, ref) -> np.ndarray:
+    """The axis-angle (..., 3) of the same rotations as ``aa`` nearest ``ref`` (..., 3).
+
+    A rotation by t about a is also a rotation by t + 2 pi n about a for every integer n
+    (n = -1: 2 pi - t about -a). Angles near pi, where an upright person's root lies in a
+    camera frame (y down), flip between a and -a from one estimate to the next; picking
+    the equivalent nearest the previous value keeps a sequence continuous, so it can be
+    filtered or interpolated component by component."""
+    aa, ref = _f64(aa), _f64(ref)
+    t = np.linalg.norm(aa, axis=-1, keepdims=True)
+    a = aa / np.where(t < _SMALL, 1.0, t)
+    n = np.round(((a * ref).sum(-1, keepdims=True) - t) / (2.0 * np.pi))
+    return np.where(t < _SMALL, aa, a * (t + 2.0 * np.pi * n))
+
+
 def quat_nlerp(q0, q1, w) -> np.ndarray:
     """(..., 4) quaternions ``w`` of the way from q0 to q1 along the shorter arc, normalised
     (nlerp: the same path as slerp, not at constant speed; w = 0.5 is the exact midpoint)."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import threading
 import time
@@ -370,6 +371,63 @@ def test_pose_filter_smooths_and_keeps_joints_consistent():
     assert filt.pose_aa[0, 0] < raw.pose_aa[0, 0]  # the ramping root angle lags when filtered
     j = body.joints(filt.pose_aa.reshape(1, 72), filt.betas, filt.trans_m[None], filt.scale)[0]
     assert np.allclose(j, filt.joints_m)
+
+
+def test_pose_filter_keeps_a_root_near_pi_upright():
+    """An upright person's root in a camera frame is a rotation by ~pi; its estimate flips
+    between the axis a and -a (here every 5th frame, as a fit from KAMA after warm ones
+    would). The same rotation either way, so the filtered root must stay ~pi from rest:
+    filtering the raw vectors component by component went through a rotation near 0."""
+    from mocapd.fitting import rotations as rot
+    from mocapd.fitting.toy_body import make_toy_body
+
+    class Flipping(FakeFitter):
+        def fit(self, kp, cameras=None):
+            p = super().fit(kp, cameras)
+            aa = p.pose_aa.copy()
+            a = np.array([1.0, 0.0, 0.02 * np.sin(0.3 * kp.seq)])
+            a /= np.linalg.norm(a)
+            t = np.pi - 0.05
+            aa[0] = a * t if kp.seq % 5 else -a * (2 * np.pi - t)  # the same rotation
+            return dataclasses.replace(p, pose_aa=aa)
+
+    fitter = Flipping()
+    fitter.body = make_toy_body()
+    out = []
+    pipe = Pipeline(config(1, filter={"enabled": True, "target": "pose", "min_cutoff_hz": 0.3}),
+                    make_components(FakeRig(fps=60, n_frames=40, file_time=True), [FakeSink(queue_len=100)], fitter),
+                    lossless=True, on_result=out.append)
+    pipe.start()
+    assert pipe.wait_done(5)
+    pipe.stop(2)
+    R = rot.rotvec_to_rotmat(np.array([r.pose.pose_aa[0] for r in out if r.pose is not None]))
+    angle = np.degrees(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    assert len(angle) == 40 and angle.min() > 170
+
+
+def test_a_frame_the_fitter_calls_lost_is_not_published_as_tracking():
+    """Fewer usable keypoints than the fitter needs: it holds its last pose and says "lost"
+    (``min_tracked_keypoints`` may be set below the fitter's own minimum); the pipeline
+    must not publish that held pose as a fresh "tracking" one."""
+
+    class Sparse(FakeFitter):
+        first_lost = 10
+
+        def fit(self, kp, cameras=None):
+            p = super().fit(kp, cameras)
+            return dataclasses.replace(p, tracking="lost") if kp.seq >= self.first_lost else p
+
+    out = []
+    pipe = Pipeline(config(1), make_components(FakeRig(fps=60, n_frames=80, file_time=True),
+                                               [FakeSink(queue_len=100)], Sparse()),
+                    lossless=True, on_result=out.append)
+    pipe.start()
+    assert pipe.wait_done(5)
+    pipe.stop(2)
+    fitted = {r.seq: r.pose.tracking for r in out if r.pose is not None}
+    assert fitted and all(v == "tracking" for k, v in fitted.items() if k < Sparse.first_lost)
+    assert not any(v == "tracking" for k, v in fitted.items() if k >= Sparse.first_lost)
+    assert fitted[max(fitted)] == "lost"  # after the grace period: the held pose, labelled lost
 
 
 def test_a_stage_that_raises_does_not_stop_the_pipeline():

@@ -210,3 +210,19 @@ def test_quat_nlerp_takes_the_shorter_arc_and_halves_exactly():
     np.testing.assert_allclose(mid, want, atol=1e-12)
     np.testing.assert_allclose(quat_to_rotvec(quat_nlerp(qa, qb, 0.0)), a, atol=1e-12)
     np.testing.assert_allclose(quat_to_rotvec(quat_nlerp(qa, qb, 1.0)), b, atol=1e-12)
+
+
+def test_rotvec_nearest_is_the_same_rotation_nearest_the_reference():
+    rng = np.random.default_rng(12)
+    a = rng.normal(size=(500, 3))
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    t = rng.uniform(0, np.pi, size=(500, 1))
+    v = a * t
+    ref = -a * (2 * np.pi - t) + rng.normal(scale=0.05, size=(500, 3))  # near the other form
+    got = rt.rotvec_nearest(v, ref)
+    np.testing.assert_allclose(rt.rotvec_to_rotmat(got), rt.rotvec_to_rotmat(v), atol=1e-12)
+    for n in (-1, 0, 1, 2):  # no equivalent a (t + 2 pi n) is nearer the reference
+        alt = a * (t + 2 * np.pi * n)
+        assert (np.linalg.norm(got - ref, axis=1) <= np.linalg.norm(alt - ref, axis=1) + 1e-12).all()
+    np.testing.assert_allclose(rt.rotvec_nearest(v, v), v, atol=1e-15)  # already nearest: unchanged
+    assert np.all(rt.rotvec_nearest(np.zeros(3), np.array([3.0, 0, 0])) == 0)
