@@ -16,7 +16,9 @@ user can stop or clear).
 Wire format: the client sends one line of JSON ``{"cmd": "estop" | "clear" |
 "status"}`` and reads one line of JSON back: ``{"ok": true, "estop": bool,
 "reason": str, "trips": int, "sinks": {...stats...}}`` or ``{"ok": false,
-"error": str}``.
+"error": str}``. The reply to a clear also has ``"cleared": bool``: a clear does not take
+while an e-stop input (``estop_input``) is active; then ``estop`` stays true and ``reason``
+says which input.
 """
 
 from __future__ import annotations
@@ -163,15 +165,21 @@ class ControlServer:
                 t.clear_estop()
             else:
                 t.estop(latched=False)
-            log.warning("e-stop cleared by control socket")
         elif cmd != "status":
             return {"ok": False, "error": f"unknown command {cmd!r} (estop, clear, status)"}
         latch = getattr(t, "latch", None)
         st = t.stats() if hasattr(t, "stats") else {}
         sinks = st.get("sinks", st) if isinstance(st, dict) else {}
-        out = {"ok": True, "estop": bool(getattr(t, "estopped", latch.tripped if latch else False)),
-               "reason": latch.reason if latch else "", "trips": latch.trips if latch else 0,
-               "sinks": _jsonable(sinks)}
+        estop = bool(getattr(t, "estopped", latch.tripped if latch else False))
+        out = {"ok": True, "estop": estop, "reason": _reason(latch, sinks) if estop else "",
+               "trips": latch.trips if latch else 0, "sinks": _jsonable(sinks)}
+        if cmd == "clear":
+            out["cleared"] = not estop
+            if estop:  # an e-stop input still active: the clear did not take
+                out["reason"] = out["reason"] or "still latched"
+                log.warning("e-stop clear by control socket refused: %s", out["reason"])
+            else:
+                log.warning("e-stop cleared by control socket")
         if self.status_extra is not None:
             out.update(self.status_extra())
         return out
@@ -199,6 +207,17 @@ class ControlServer:
             self.path.unlink()
         except OSError:
             pass
+
+
+def _reason(latch, sinks) -> str:
+    """Why the e-stop is latched: the latch's reason, else (a target without one, the service's
+    pipeline proxy) the first hardware sink's ``estop_reason``."""
+    if latch is not None and latch.reason:
+        return latch.reason
+    for st in sinks.values() if isinstance(sinks, dict) else ():
+        if isinstance(st, dict) and st.get("estop_reason"):
+            return str(st["estop_reason"])
+    return ""
 
 
 def _jsonable(x):

@@ -120,6 +120,10 @@ class Sink:
     def estop(self, reason: str = "estop") -> None:
         self.latch.trip(reason)
 
+    def active_estop_input(self) -> str | None:
+        """A hardware sink's e-stop input that is active now; other sinks have none."""
+        return None
+
     def stats(self) -> dict:
         return {"name": self.name, "kind": self.kind, "rate_hz": round(self._rate.rate(), 2),
                 "submitted": self.submitted, "processed": self.processed, "drops": self.drops,
@@ -317,9 +321,16 @@ class HardwareSink(Sink):
         self._next_retry = now + self._backoff
         self._backoff = min(self._backoff * 2, self.reconnect_max_s)
 
-    def _poll_estop_input(self, now: float) -> None:
+    def active_estop_input(self) -> str | None:
+        """The e-stop input path when it is active now (read at once, not rate-limited), else None."""
         path = self.cfg.estop_input
-        if not path or now < self._next_input_poll:
+        return path if path and estop_input_active(path, self.cfg.estop_input_mode) else None
+
+    def _poll_estop_input(self, now: float, force: bool = False) -> None:
+        """Trip the latch while the e-stop input is active: read every 50 ms, and at once
+        (``force``) before the sink would leave its e-stop."""
+        path = self.cfg.estop_input
+        if not path or (now < self._next_input_poll and not force):
             return
         self._next_input_poll = now + 0.05
         if estop_input_active(path, self.cfg.estop_input_mode):
@@ -331,7 +342,11 @@ class HardwareSink(Sink):
             cmds = self.retarget.commands(pose.pose_aa) if pose.is_finite() else np.full(len(self.retarget), np.nan)
             self.safety.update(cmds, pose.tracking, now)
             self.processed += 1
-        self._poll_estop_input(now)
+        # a latch cleared while this sink is in its e-stop (safe-off sent, or the last step said
+        # estop): the input is read now, before anything (enable, a command) can reach the device,
+        # not up to 50 ms later
+        leaving = not self.latch.tripped and (self._off_applied or self.safety.state == "estop")
+        self._poll_estop_input(now, force=leaving)
         # an e-stop while the link is down (waiting out a fault's back-off) does not wait for the
         # next retry: one connection attempt at once carries the safe-off (_connect under the latch)
         estop_now = self.latch.tripped and self._estop_tried != self.latch.generation
@@ -398,7 +413,8 @@ class HardwareSink(Sink):
         self.connected = False
 
     def stats(self) -> dict:
-        return {**super().stats(), **self.safety.stats(), "connected": self.connected,
+        return {**super().stats(), **self.safety.stats(), "estop_reason": self.latch.reason,
+                "connected": self.connected,
                 "reconnects": max(0, self.reconnects - 1), "commands_sent": self.sent,
                 "bytes_sent": getattr(self.driver.link, "bytes_sent", 0),
                 "link_utilisation": round(self.budget.utilisation, 3)}
@@ -493,14 +509,23 @@ class SinkFanout:
             t.join(timeout + 1.0)
 
     def estop(self, latched: bool = True, reason: str = "estop") -> None:
-        """Trip the shared latch (latched=False clears it)."""
+        """Trip the shared latch (latched=False clears it, as :meth:`clear_estop`)."""
         if latched:
             self.latch.trip(reason)
         else:
-            self.latch.clear()
+            self.clear_estop()
 
-    def clear_estop(self) -> None:
+    def clear_estop(self) -> bool:
+        """Clear the shared latch, unless an e-stop input of any sink is active now: then the
+        clear does not take, the latch stays tripped and its reason says which input. Returns
+        whether it cleared. (Each sink also reads its input before it leaves its e-stop.)"""
+        active = [p for s in self.sinks if (p := s.active_estop_input())]
+        if active:
+            self.latch.trip(f"estop input {', '.join(active)} still active: clear refused")
+            log.warning("e-stop clear refused: estop input %s still active", ", ".join(active))
+            return False
         self.latch.clear()
+        return True
 
     @property
     def estopped(self) -> bool:

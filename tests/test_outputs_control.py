@@ -158,3 +158,79 @@ def test_an_operator_shell_finds_the_system_service(tmp_path, monkeypatch):
         assert fan.latch.tripped
     finally:
         srv.stop()
+
+
+def input_sink(tmp_path, name="maestro"):
+    """A Maestro sink on loop:// with an ``exists`` e-stop input, ticked by hand (a fake clock)."""
+    cfg = OutputConfig(kind="maestro", name=name, port="loop://", estop_input=str(tmp_path / "ESTOP"),
+                       channels=channels("maestro", 2))
+    return HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+
+
+def wire(sink) -> bytes:
+    ser = sink.driver.link.serial
+    return ser.read(ser.in_waiting) if ser is not None else b""
+
+
+def test_a_clear_does_not_take_while_an_estop_input_is_active(tmp_path):
+    """`mocapd estop --clear` with the e-stop input still active cleared the latch: Set Speed and
+    targets went out for up to 5 ticks until the (50 ms) input poll tripped it again. The clear
+    is refused, the reply says the e-stop is still latched and why, and nothing reaches the device."""
+    (tmp_path / "ESTOP").touch()
+    s = input_sink(tmp_path)
+    other = HardwareSink(OutputConfig(kind="maestro", name="arm", port="loop://", channels=channels("maestro", 2)),
+                         make_driver(OutputConfig(kind="maestro", port="loop://", channels=channels("maestro", 2))),
+                         Retargeter(channels("maestro", 2)))
+    fan = SinkFanout([s, other])
+    srv = start_control(fan, tmp_path / "c.sock")
+    try:
+        t = 0.0
+        for _ in range(20):
+            for k in fan.sinks:
+                k.submit(make_pose(np.zeros((24, 3))))
+                k._tick(t)
+            t += 0.01
+        assert fan.estopped and "ESTOP" in fan.latch.reason
+        wire(s), wire(other)  # the safe-off of each
+        r = send_command("clear", tmp_path / "c.sock")
+        assert r["ok"] and r["estop"] is True and r["cleared"] is False
+        assert str(tmp_path / "ESTOP") in r["reason"] and "still active" in r["reason"]
+        assert fan.estopped and fan.clear_estop() is False
+        for _ in range(10):  # no sink leaves its e-stop: not even the one without an input
+            for k in fan.sinks:
+                k.submit(make_pose(np.zeros((24, 3))))
+                k._tick(t)
+            t += 0.01
+            assert wire(s) == b"" and wire(other) == b""
+        # the input released: the clear takes, Set Speed (enable) then targets go out again
+        (tmp_path / "ESTOP").unlink()
+        r = send_command("clear", tmp_path / "c.sock")
+        assert r["estop"] is False and r["cleared"] is True and r["reason"] == ""
+        s.submit(make_pose(np.zeros((24, 3))))
+        s._tick(t)
+        out = wire(s)
+        assert out[:1] == b"\x87" and b"\x84" in out
+    finally:
+        srv.stop()
+        for k in fan.sinks:
+            k.driver.close()
+
+
+def test_a_sink_reads_its_estop_input_before_leaving_its_estop(tmp_path):
+    """The latch cleared by any path (here directly) while the input is active: the sink reads the
+    input at once, not at its next 50 ms poll, so no enable and no command goes out in between."""
+    (tmp_path / "ESTOP").touch()
+    s = input_sink(tmp_path)
+    try:
+        for k in range(20):
+            s.submit(make_pose(np.zeros((24, 3))))
+            s._tick(k * 0.01)
+        assert s.latch.tripped and wire(s)[:1] == b"\x84"  # connected under the latch: safe-off
+        s.latch.clear()
+        for k in range(20, 30):  # 10 ms ticks: within one 50 ms poll period
+            s.submit(make_pose(np.zeros((24, 3))))
+            s._tick(k * 0.01)
+            assert s.latch.tripped and wire(s) == b""
+        assert s.sent == 0
+    finally:
+        s.driver.close()
