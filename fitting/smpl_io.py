@@ -7,7 +7,7 @@ Two layouts are read:
 - the official ``.pkl`` (Python 2 pickle with chumpy objects and a scipy
   sparse ``J_regressor``), read WITHOUT chumpy or unpickling arbitrary code:
   a restricted unpickler resolves only numpy's array/dtype/scalar
-  reconstruction, ``copyreg._reconstructor``, ``_codecs.encode``,
+  reconstruction (protocol 5's ``_frombuffer`` too), ``copyreg._reconstructor``, ``_codecs.encode``,
   ``object`` and the set/frozenset/slice/complex builtins; chumpy classes and scipy.sparse matrices become inert stubs that
   only collect their pickled state, converted afterwards into plain arrays.
   Anything else in the file is an error (:class:`~mocapd.daemon.errors.ModelError`).
@@ -141,7 +141,29 @@ def _safe_globals() -> dict:
     for mod in ("numpy.core.multiarray", "numpy._core.multiarray"):
         ok[(mod, "_reconstruct")] = ma._reconstruct
         ok[(mod, "scalar")] = ma.scalar
+    # pickle protocol 5 writes a contiguous array as _frombuffer(buf, dtype, shape, order[,
+    # axis_order]): np.frombuffer(buf, dtype) reshaped (and transposed): no code of the file's
+    # choosing runs, and frombuffer refuses a dtype holding objects
+    for mod in ("numpy.core.numeric", "numpy._core.numeric"):
+        ok[(mod, "_frombuffer")] = _frombuffer
     return ok
+
+
+def _frombuffer(buf, dtype, shape, order, axis_order=None):
+    """numpy's ``_core.numeric._frombuffer`` (what protocol 5 pickles of arrays call), with
+    its arguments checked: a bytes-like ``buf``, a dtype without objects, an order of "C",
+    "F" or "K" (numpy's own is the same code, unchecked)."""
+    if not isinstance(buf, bytes | bytearray | memoryview | pickle.PickleBuffer):
+        raise pickle.UnpicklingError(f"array buffer of type {type(buf).__name__}")
+    dt = np.dtype(dtype)
+    if dt.hasobject:
+        raise pickle.UnpicklingError(f"array of dtype {dt} holds Python objects")
+    if order not in ("C", "F", "K"):
+        raise pickle.UnpicklingError(f"array order {order!r}")
+    a = np.frombuffer(buf, dtype=dt)
+    if order == "K" and axis_order is not None:
+        return a.reshape(shape, order="C").transpose(axis_order)
+    return a.reshape(shape, order=order)
 
 
 class _RestrictedUnpickler(pickle.Unpickler):

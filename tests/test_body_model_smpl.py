@@ -126,6 +126,51 @@ def test_load_smpl_pkl_without_chumpy(tmp_path, smpl_arrays):
     assert m.parents[0] == -1
 
 
+@pytest.mark.parametrize("protocol", [2, 4, 5])
+def test_plain_numpy_pkl_at_every_protocol(tmp_path, smpl_arrays, protocol):
+    """An SMPL pkl of plain numpy arrays and a scipy sparse J_regressor, at protocol 5 too
+    (pickle.HIGHEST_PROTOCOL: its arrays are rebuilt by numpy's ``_frombuffer``, which the
+    restricted unpickler refused)."""
+    d = dict(smpl_arrays, J_regressor=sp.csc_matrix(smpl_arrays["J_regressor"]))
+    d["shapedirs"] = np.asfortranarray(d["shapedirs"])  # an F-ordered array: order "F"
+    # one block in memory, its axes permuted: order "K" with axis_order
+    d["posedirs"] = d["posedirs"].transpose(1, 0, 2).copy().transpose(1, 0, 2)
+    path = tmp_path / f"SMPL_p{protocol}.pkl"
+    with open(path, "wb") as f:
+        pickle.dump(d, f, protocol=protocol)
+    m = load_body_model(path)
+    ref = load_body_model_from_arrays(tmp_path, smpl_arrays)
+    poses = np.random.default_rng(2).normal(scale=0.3, size=(2, 72))
+    np.testing.assert_array_equal(m.vertices(poses, np.ones(10)), ref.vertices(poses, np.ones(10)))
+
+
+class _Evil:
+    def __init__(self, *args):
+        self.args = args
+
+    def __reduce__(self):
+        try:
+            from numpy._core.numeric import _frombuffer
+        except ImportError:  # numpy < 2
+            from numpy.core.numeric import _frombuffer
+        return _frombuffer, self.args
+
+
+@pytest.mark.parametrize("args, what", [
+    ((b"\0" * 8, np.dtype(object), (1,), "C"), "holds Python objects"),
+    ((b"\0" * 8, np.dtype([("a", "f8"), ("o", "O")]), (1,), "C"), "holds Python objects"),
+    ((sp.eye(1, format="csr"), np.dtype("f8"), (1,), "C"), "array buffer of type"),
+    ((b"\0" * 8, np.dtype("f8"), (1,), "X"), "array order"),
+])  # fmt: skip
+def test_protocol5_array_reconstruction_is_checked(tmp_path, args, what):
+    """_frombuffer is resolved only with a bytes buffer and a dtype without objects."""
+    path = tmp_path / "evil.pkl"
+    with open(path, "wb") as f:
+        pickle.dump({"v_template": _Evil(*args)}, f, protocol=5)
+    with pytest.raises(ModelError, match=what):
+        load_body_model(path)
+
+
 def test_pkl_under_another_name_and_non_model_files(tmp_path, smpl_arrays):
     """What a file holds decides how it is read, not its name: an SMPL pickle saved without
     .pkl goes through the same chumpy-free reader; a file that is neither a zip nor a pickle
