@@ -42,6 +42,32 @@ def free_udp_port() -> int:
     return p
 
 
+def test_vmc_time_steps_with_the_poses_after_long_uptime():
+    """/VMC/Ext/T is a float32: counted from the sink's first pose, 60 fps poses after 28 h of
+    uptime still step by 1/60 s (as float32 seconds since boot they stepped by 15.6 or 23.4 ms)."""
+    from pythonosc.osc_bundle import OscBundle
+
+    from mocapd.drivers.outputs.vmc import VmcSink
+
+    sent = []
+
+    class Sock:
+        def sendto(self, data, addr):
+            sent.append(data)
+
+        def close(self):
+            pass
+
+    (s,) = build_sinks([OutputConfig(kind="vmc")])
+    assert isinstance(s, VmcSink)
+    s.sock = Sock()
+    t0 = 28 * 3600 * 10**9
+    for k in range(6):
+        s._handle(make_pose(t_ns=t0 + k * 16_666_667))
+    ts = [OscBundle(d).content(0).params[0] for d in sent]
+    np.testing.assert_allclose(np.diff(ts), 1 / 60, atol=1e-6)
+
+
 def test_vmc_default_target():
     (s,) = build_sinks([OutputConfig(kind="vmc")])
     assert s.addr == ("127.0.0.1", 39539)
@@ -76,7 +102,7 @@ def test_vmc_bundle_reproduces_smpl_pose():
     assert addrs[:3] == ["/VMC/Ext/T", "/VMC/Ext/OK", "/VMC/Ext/Root/Pos"]
     assert addrs[3:] == ["/VMC/Ext/Bone/Pos"] * 22
     t_args = first[0][1]
-    assert len(t_args) == 1 and isinstance(t_args[0], float) and t_args[0] == pytest.approx(1234.5)
+    assert len(t_args) == 1 and isinstance(t_args[0], float) and t_args[0] == 0.0  # the sink's first pose
     ok = first[1][1]
     assert len(ok) == 4 and all(isinstance(v, int) for v in ok) and ok[0] == 1 and ok[3] == 1
     assert got[26][1][3] == 0  # the second bundle says tracking lost
@@ -415,6 +441,32 @@ def test_bvh_and_vmc_with_the_body_model(body, tmp_path):
         j = UNITY[name]
         if j:
             np.testing.assert_allclose(pos * [-1, 1, 1], 1.05 * (rest[j] - rest[SMPL_PARENTS[j]]), atol=1e-6)
+
+
+def test_amass_trans_of_a_camera_frame_pose_with_the_pelvis_off_the_origin(body, tmp_path):
+    """The root turns about the pelvis: turning a camera-frame pose y-up moves trans by
+    (C - I) scale J0 as well; SMPL's own rest pelvis is ~(0, -0.24, 0.03) m from its origin."""
+    from mocapd.drivers.outputs.amass import AmassWriter
+    from mocapd.fitting.body_model import BodyModel
+    from mocapd.fitting.types import BodyPose
+
+    m = BodyModel(body.v_template + [-0.0022, -0.2408, 0.0286], body.shapedirs, body.J_regressor, body.weights,
+                  body.parents, body.faces, body.kp_regressor, name="smpl-like")
+    assert np.linalg.norm(m.rest_joints()[0]) > 0.2
+    rng = np.random.default_rng(2)
+    aa = rng.normal(0, 0.3, (24, 3))
+    aa[0] = [np.pi - 0.1, 0, 0.2]  # upright in OpenCV camera axes
+    betas, trans, s = rng.normal(0, 1, body.shapedirs.shape[-1]), np.array([0.1, 0.2, 3.0]), 1.07
+    J = m.joints(aa.reshape(72), betas, trans, s)[0]
+    kp = m.keypoints(aa.reshape(72), betas, trans, s)[0]
+    w = AmassWriter(tmp_path / "cam.npz")
+    for k in range(3):
+        w.write(BodyPose(timestamp_ns=k * 16_666_667, pose_aa=aa, betas=betas, trans_m=trans, scale=s,
+                         joints_m=J, keypoints_m=kp, frame="camera:cam01"))
+    w.close()
+    z = np.load(tmp_path / "cam.npz")
+    got = m.joints(z["poses"][0], z["betas"], z["trans"][0], float(z["scale"][0]))[0]
+    np.testing.assert_allclose(got, J @ np.diag([1.0, -1.0, -1.0]), atol=1e-9)
 
 
 def test_websocket_stops_promptly_with_clients_connected():

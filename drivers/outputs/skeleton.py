@@ -37,8 +37,11 @@ def to_yup(pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if str(pose.frame).startswith("camera"):
         C = CAMERA_TO_YUP
         aa[0] = rot.rotmat_to_rotvec(C @ rot.rotvec_to_rotmat(aa[0]))
+        # the root turns about the pelvis, which sits at scale * J0 + trans (J0: the model's
+        # rest pelvis, not always at the origin: SMPL's is ~(0, -0.24, 0.03) m), so the
+        # turned trans is C trans + (C - I) scale J0 = C pelvis - (pelvis - trans)
+        tr = C @ J[0] - (J[0] - tr)
         J = J @ C.T
-        tr = C @ tr
     return aa, J, tr
 
 

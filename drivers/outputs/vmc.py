@@ -2,7 +2,9 @@
 
 One OSC bundle per pose, in this order (as SlimeVR and other senders do):
 
-- ``/VMC/Ext/T ,f`` time in seconds (the pose's capture time);
+- ``/VMC/Ext/T ,f`` time in seconds: the pose's capture time since the sink's first pose
+  (a float32 of the monotonic clock, seconds since boot, would step by 15.6 or 23.4 ms
+  at 60 fps after a day's uptime, and by 0 or 62.5 ms after 12 days);
 - ``/VMC/Ext/OK ,iiii`` loaded=1, calibration state=3 (done), calibration
   mode=0 (normal), tracking (1 = tracking, 0 = lost) — the v2.7 form; older
   receivers read the first int only;
@@ -99,6 +101,7 @@ class VmcSink(EventSink):
         self.sock: socket.socket | None = None
         self.skipped_nonfinite = 0
         self.bytes_sent = 0
+        self._t0_ns: int | None = None  # /VMC/Ext/T counts from the first pose sent
 
     def _open(self) -> None:
         try:
@@ -111,7 +114,9 @@ class VmcSink(EventSink):
         if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
             self.skipped_nonfinite += 1  # receivers throw on NaN bones: send nothing for this frame
             return
-        data = build_bundle(pose, pose.timestamp_ns * 1e-9)
+        if self._t0_ns is None:
+            self._t0_ns = int(pose.timestamp_ns)
+        data = build_bundle(pose, (int(pose.timestamp_ns) - self._t0_ns) * 1e-9)
         self.sock.sendto(data, self.addr)
         self.bytes_sent += len(data)
 
