@@ -47,6 +47,7 @@ precomputed per-pair (3, 207) matrix, so keypoints stay EXACTLY equal to
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -542,20 +543,51 @@ def _load_file(path: Path, head: bytes) -> BodyModel:
         raise ModelError(f"{path}: not a body model: neither an .npz (zip) nor an SMPL .pkl "
                          f"(starts with {head!r})")  # fmt: skip
     try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except ValueError as e:
-        if "pickle" in str(e):  # object arrays need pickle: refused
-            raise ModelError(
-                f"{path}: holds pickled objects, which mocapd refuses to load ({e})"
-            ) from e
-        raise ModelError(f"{path}: not a readable npz file ({e})") from e  # a corrupt member
-    except (OSError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:  # corrupt zip
-        raise ModelError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from e
-    if _str(d, "kind") == FORMAT_KIND:
-        return _from_mocapd_npz(d, path)
-    if "kintree_table" in d or "f" in d:
-        from mocapd.fitting.smpl_io import smpl_arrays_to_model
+        z = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:
+        raise ModelError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from e  # corrupt zip
+    with z:  # only the members a loader asks for are read (an unused one may be anything)
+        d = _NpzMembers(z, path)
+        if _str(d, "kind") == FORMAT_KIND:
+            return _from_mocapd_npz(d, path)
+        if "kintree_table" in d or "f" in d:
+            from mocapd.fitting.smpl_io import smpl_arrays_to_model
 
-        return smpl_arrays_to_model(d, name=path.stem)
+            return smpl_arrays_to_model(d, name=path.stem)
     raise ModelError(f"{path}: neither a mocapd body model nor an SMPL model file")
+
+
+class _NpzMembers(Mapping):
+    """An open npz's members by name, each read when first asked for; a member that cannot be
+    read (an object array, which needs pickle; a corrupt one) is a ModelError naming it."""
+
+    def __init__(self, z, path: Path) -> None:
+        self._z, self._path, self._read = z, path, {}
+
+    def __contains__(self, key) -> bool:  # without reading the member
+        return key in self._z.files
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        import zipfile
+        import zlib
+
+        if key not in self._read:
+            if key not in self._z.files:
+                raise KeyError(key)
+            try:
+                self._read[key] = self._z[key]
+            except ValueError as e:
+                if "pickle" in str(e):  # object arrays need pickle: refused
+                    raise ModelError(f"{self._path}: member {key!r} holds pickled objects, which "
+                                     f"mocapd refuses to load ({e})") from e  # fmt: skip
+                raise ModelError(f"{self._path}: not a readable npz file (member {key!r}: {e})") from e
+            except (OSError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:
+                raise ModelError(f"{self._path}: not a readable npz file (member {key!r}: "
+                                 f"{type(e).__name__}: {e})") from e  # fmt: skip
+        return self._read[key]
+
+    def __iter__(self):
+        return iter(self._z.files)
+
+    def __len__(self) -> int:
+        return len(self._z.files)

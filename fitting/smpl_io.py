@@ -277,8 +277,11 @@ def smpl_arrays_to_model(d: dict, name: str = "smpl") -> BodyModel:
     pd = d.get("posedirs")
     faces = _dense(d.get("f", d.get("faces")), np.int64, "f", who)
     meta = {}
-    if "gender" in d:
-        g = d["gender"]
+    try:
+        g = d.get("gender")
+    except ModelError:  # an unreadable member that only names the gender: left out
+        g = None
+    if g is not None:
         meta["provenance"] = f"user SMPL file, gender={g.item() if hasattr(g, 'item') else g}"
     return BodyModel(
         v_template=v,

@@ -44,6 +44,12 @@ def smpl_arrays():
     }
 
 
+@pytest.fixture(scope="module")
+def toy_npz_arrays():
+    """The toy body in mocapd's own npz format, as arrays."""
+    return make_toy_body().to_arrays()
+
+
 def _fake_chumpy():
     """A module named chumpy.ch with a Ch class, standing in for chumpy while pickling."""
     pkg = types.ModuleType("chumpy")
@@ -169,6 +175,26 @@ def test_protocol5_array_reconstruction_is_checked(tmp_path, args, what):
         pickle.dump({"v_template": _Evil(*args)}, f, protocol=5)
     with pytest.raises(ModelError, match=what):
         load_body_model(path)
+
+
+def test_npz_members_read_only_when_needed(tmp_path, smpl_arrays, toy_npz_arrays):
+    """An SMPL (or mocapd) npz with an unused object-array member (a converted file's
+    pose_training_info dict; an object-array gender) loads: only the members needed are read;
+    a needed member that is an object array is refused by name."""
+    obj = np.array({"a": 1}, dtype=object)
+    path = tmp_path / "SMPL_extra.npz"
+    np.savez(path, **smpl_arrays, pose_training_info=obj, gender=np.array(["neutral"], dtype=object))
+    m = load_body_model(path)
+    ref = load_body_model_from_arrays(tmp_path, smpl_arrays)
+    poses = np.random.default_rng(2).normal(scale=0.3, size=(2, 72))
+    np.testing.assert_array_equal(m.keypoints(poses), ref.keypoints(poses))
+    np.savez(tmp_path / "ours.npz", **toy_npz_arrays, notes=obj)
+    assert load_body_model(tmp_path / "ours.npz").n_vertices == make_toy_body().n_vertices
+    for key, arrays in (("shapedirs", smpl_arrays), ("weights", toy_npz_arrays)):
+        bad = tmp_path / f"obj_{key}.npz"
+        np.savez(bad, **{**arrays, key: np.array([arrays[key]], dtype=object)})
+        with pytest.raises(ModelError, match=rf"obj_{key}\.npz: member '{key}' holds pickled objects"):
+            load_body_model(bad)
 
 
 def test_pkl_under_another_name_and_non_model_files(tmp_path, smpl_arrays):
