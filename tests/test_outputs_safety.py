@@ -202,3 +202,51 @@ def test_bad_limits_refused():
     # out-of-range tuning is clamped to the safe bounds, never disables anything
     s = SafetyLayer([0.0], [-1.0], [1.0], [1.0], watchdog_s=1e9, hold_s=1e9, ramp_s=0.0)
     assert s.watchdog_s <= 2.0 and s.hold_s <= 10.0 and s.ramp_s >= 0.1
+
+
+@pytest.mark.parametrize("first", [0.0, 0.3, 0.45, 0.6])
+def test_start_up_ramp_runs_ramp_s_from_the_first_target(first):
+    """The blend was anchored to the connect time: a first pose within hold_s of it (cameras
+    still warming up) found the ramp part-way done, and the output jumped to the blend point at
+    full slew (50 us a tick instead of 2.5). It starts from neutral when the first target comes
+    and takes ramp_s, whenever that is."""
+    neutral, target, ramp_s = 1500.0, 2000.0, 2.0
+    s = SafetyLayer([neutral], [1000.0], [2000.0], [5000.0], hold_s=0.5, watchdog_s=0.3, ramp_s=ramp_s,
+                    max_dt=0.05)
+    s.reset(0.0)
+    outs = []
+    for k in range(400):
+        t = k * 0.01
+        if t >= first - 1e-9:
+            s.update([target], "tracking", t)
+        outs.append((t, float(s.step(t)[0])))
+    assert all(v == neutral for t, v in outs if t <= first + 1e-9)
+    step = max(b[1] - a[1] for a, b in zip(outs[:-1], outs[1:], strict=True))
+    assert step <= (target - neutral) / ramp_s * 0.01 + 1e-6  # the ramp's rate, never the slew limit
+    done = next(t for t, v in outs if v >= target - 1e-9)
+    assert done == pytest.approx(first + ramp_s, abs=0.011)
+
+
+def test_the_ramp_after_an_estop_clear_waits_for_a_target_too():
+    s = layer()
+    s.reset(0.0)
+    t = 0.0
+    for _ in range(200):  # tracking at the target, ramp long done
+        t += 0.01
+        s.update([2000.0, 1.0, 20.0], "tracking", t)
+        s.step(t)
+    s.latch.trip("test")
+    for _ in range(100):  # 1 s latched: the last target is stale by the clear
+        t += 0.01
+        assert s.step(t) is None
+    s.latch.clear()
+    t_back = t + 0.4  # silent, within hold_s, after the clear
+    while t < t_back:
+        t += 0.01
+        s.step(t)
+    before, goal = s.output.copy(), np.array([1500.0, 0.0, 17.0])  # ramp rate below the slew limit
+    t0 = t + 0.01
+    for k in range(10):  # the 1 s ramp from the first target on, not slew-limited towards 40 % of the way
+        s.update(goal, "tracking", t0 + 0.01 * k)
+        out = s.step(t0 + 0.01 * k)
+        assert np.allclose(out, before + 0.01 * k * (goal - before), atol=1e-6), k

@@ -19,7 +19,8 @@ bounds the schema enforces). What it guarantees, per channel and per tick:
   and the sink puts the hardware in its safe-off state (torque off, idle, no
   pulses). After a clear, output resumes from the last command sent, ramped;
 - **start-up ramp**: output starts at neutral and blends to the target over
-  ``ramp_s`` (also after a reconnect, since the device may have rebooted).
+  ``ramp_s`` from the first fresh target (also after a reconnect, since the
+  device may have rebooted, and after an e-stop clear).
 
 :func:`check_wire` is the last guard right before encoding: it raises
 :class:`~mocapd.daemon.errors.SafetyError` on anything outside the limits.
@@ -131,6 +132,7 @@ class SafetyLayer:
         self._t_prev = t
         self._ramp_t0 = t
         self._ramp_from = self.output.copy()
+        self._ramp_waiting = True  # the ramp's clock starts with the first fresh target
         self._target: np.ndarray | None = None
         self._t_target = -np.inf
         self._target_lost = True
@@ -176,6 +178,14 @@ class SafetyLayer:
         if fresh:
             if self.state == "neutral":
                 self._start_ramp(t)  # tracking back after easing away: blend in again
+            if self._ramp_waiting:
+                # the first target since the ramp began (start-up, reconnect, e-stop clear): the
+                # blend runs over ramp_s from here, from where the output is. Anchored to the
+                # connect time, a target that came within hold_s of it found the blend part-way
+                # done, and the output jumped to the blend point at full slew
+                self._ramp_waiting = False
+                self._ramp_t0 = t
+                self._ramp_from = self.output.copy()
             self._loss_start = None
             goal = self._target
             in_ramp = self._ramp_t0 is not None and t - self._ramp_t0 < self.ramp_s
@@ -207,6 +217,7 @@ class SafetyLayer:
     def _start_ramp(self, t: float) -> None:
         self._ramp_t0 = t
         self._ramp_from = self.output.copy()
+        self._ramp_waiting = True
         self.state = "ramp"
 
     def at_neutral(self, tol: float = 1e-9) -> bool:
