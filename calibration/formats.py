@@ -44,13 +44,36 @@ QCA_SUBPIXELS = 64  # Qualisys stores intrinsics (and the sensor extent) in 1/64
 
 # --------------------------------------------------------------------------- API
 def load_calibration(path: str | Path) -> dict[str, CameraModel]:
-    """Cameras of a calibration file, by name, in file order.
+    """Cameras of a calibration file, by name, in file order, in mocapd's y-up world.
 
-    ``*.qca.txt`` / ``*.qca`` files are read as Qualisys calibrations, anything
-    else as anipose/Pose2Sim TOML. Raises :class:`ConfigError` when the file is
-    missing or malformed.
+    ``*.qca.txt`` / ``*.qca`` files are read as Qualisys calibrations (their world is z
+    up), anything else as anipose/Pose2Sim TOML, whose ``[metadata] world_up`` (``"y"``,
+    ``"z"``, ``"-y"``, ``"-z"``, ``"x"``, ``"-x"``; default ``"y"``) names the axis that
+    points up in its world: another than ``"y"`` is turned onto +y (:func:`world_to_y_up`),
+    so poses, files and avatars come out upright whatever the calibration's world.
+    :func:`read_calibration` gives the file's own world. Raises :class:`ConfigError` when
+    the file is missing or malformed.
     """
-    return read_calibration(path)[0]
+    cams, meta = read_calibration(path)
+    R = world_to_y_up(meta.get("world_up", "y"), f"{path}: [metadata] world_up")
+    return cams if R is None else {k: c.transform_world(R) for k, c in cams.items()}
+
+
+def world_to_y_up(up, where: str = "world_up") -> np.ndarray | None:
+    """The rotation taking a world whose ``up`` axis (``"z"``, ``"-y"``, ...) points up to
+    one with +y up (the smallest turn: about x for a z axis, about z for an x axis, π about
+    x for -y); None for ``"y"``. Raises :class:`ConfigError` naming ``where`` otherwise."""
+    u = str(up).strip().lower()
+    if u in ("y", "+y"):
+        return None
+    rots = {"z": Z_UP_TO_Y_UP, "+z": Z_UP_TO_Y_UP, "-z": Z_UP_TO_Y_UP.T,
+            "-y": np.diag([1.0, -1.0, -1.0]),
+            "x": np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+            "+x": np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+            "-x": np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])}  # fmt: skip
+    if u not in rots:
+        raise ConfigError(f"{where} = {up!r}: not an axis (one of y, z, -y, -z, x, -x)")
+    return rots[u]
 
 
 def read_calibration(path: str | Path) -> tuple[dict[str, CameraModel], dict]:

@@ -263,11 +263,31 @@ def test_qca_conventions_synthetic(tmp_path):
     cams = [c.transform_world(Z_UP_TO_Y_UP.T) for c in ring_rig(3, size=(1088, 1920))]
     p = tmp_path / "rig.qca.txt"
     p.write_text(_qca_xml(cams))
-    got = load_calibration(p)  # by suffix
+    got, meta = read_calibration(p)  # by suffix; the file's own (z-up) world
     _assert_same({c.name: c for c in cams}, got, atol=1e-9)
+    assert meta["world_up"] == "z"
     # back to y-up: the camera centres are 1.6 m high again
     for c in to_y_up(got).values():
         assert abs(c.center_world[1] - 1.6) < 1e-9
+    # what the daemon loads is mocapd's y-up world already
+    _assert_same(to_y_up(got), load_calibration(p), atol=1e-12)
+
+
+def test_world_up_metadata_turns_the_world_upright(tmp_path):
+    """A TOML calibration whose [metadata] world_up names another axis loads y-up; the file's
+    own world stays readable; a bad value is refused naming the key."""
+    from mocapd.calibration.formats import world_to_y_up
+
+    base = ring_rig(3)  # y-up, centres 1.6 m high
+    for up in ("z", "-z", "-y", "x", "-x"):
+        R = world_to_y_up(up)
+        tilted = [c.transform_world(R.T) for c in base]  # the same rig in a world with `up` up
+        p = save_calibration(tilted, tmp_path / f"{up}.toml", {"world_up": up})
+        _assert_same({c.name: c for c in tilted}, read_calibration(p)[0], atol=1e-12)
+        _assert_same({c.name: c for c in base}, load_calibration(p), atol=1e-9)
+    p = save_calibration(base, tmp_path / "bad.toml", {"world_up": "up"})
+    with pytest.raises(ConfigError, match=r"bad\.toml: \[metadata\] world_up = 'up'"):
+        load_calibration(p)
 
 
 def test_import_qca_rejects_garbage(tmp_path):
