@@ -841,12 +841,18 @@ def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol, info):
 @njit
 def adam_solve(x0, ti, tf, fx, fv, iters, lrv, beta1, beta2, free_mask):
     """Adam from x0 (Refiner.solve_adam_reference's loop, fused; gradient-only evaluations).
-    -> (x, cost0, cost, kp (26, 3), joints (24, 3))."""
+    -> (x, cost0, cost, kp (26, 3), joints (24, 3)) of the best iterate (x0 included):
+    Adam's first steps move every parameter by about its step size whatever its gradient,
+    so a few iterations from a good start can end above it."""
     n = x0.shape[0]
     g = np.empty(n)
     H = np.empty((0, 0))
     kp = np.empty((26, 3))
     gj = np.empty((24, 3))
+    xb = x0.copy()
+    kpb = np.empty((26, 3))
+    gjb = np.empty((24, 3))
+    best = np.inf
     x = x0.copy()
     i_s = n - 4
     m = np.zeros(n)
@@ -860,6 +866,16 @@ def adam_solve(x0, ti, tf, fx, fv, iters, lrv, beta1, beta2, free_mask):
         cost, _act = _evaluate(x, 1 if i < iters else 0, a, H, g, kp, gj)
         if i == 0:
             c0 = cost
+        if cost < best or i == 0:
+            best = cost
+            for j in range(n):
+                xb[j] = x[j]
+            for r in range(26):
+                for c in range(3):
+                    kpb[r, c] = kp[r, c]
+            for r in range(24):
+                for c in range(3):
+                    gjb[r, c] = gj[r, c]
         if i == iters:
             break
         b1p *= beta1
@@ -872,7 +888,7 @@ def adam_solve(x0, ti, tf, fx, fv, iters, lrv, beta1, beta2, free_mask):
             vh = v[j] / (1 - b2p)
             x[j] = x[j] - free_mask[j] * lrv[j] * mh / (np.sqrt(vh) + 1e-8)
         x[i_s] = max(x[i_s], 1e-3)
-    return x, c0, cost, kp, gj
+    return xb, c0, best, kpb, gjb
 
 
 @njit

@@ -704,10 +704,13 @@ class Refiner:
         v = np.zeros(self.n_params)
         c0 = None
         cost = 0.0
+        best = None  # (cost, x, kinematics) of the best iterate, the start included
         for i in range(1, iters + 1):
             cost, _, g = self.evaluate(x, fd, bf, hess=False)
             if c0 is None:
                 c0 = cost
+            if best is None or cost < best[0]:
+                best = (cost, x.copy(), self._last_fk)
             g = 2.0 * g
             m = betas1 * m + (1 - betas1) * g
             v = betas2 * v + (1 - betas2) * g * g
@@ -716,5 +719,9 @@ class Refiner:
             x = x - self._free_mask * lrv * mh / (np.sqrt(vh) + 1e-8)
             x[self._i_s] = max(x[self._i_s], 1e-3)
         cost = self.evaluate(x, fd, bf, jac=False)[0]
-        self.last_fk = self._last_fk
+        if best is None or cost < best[0]:
+            best = (cost, x, self._last_fk)
+        # the best iterate: Adam's first steps move every parameter by about its step size
+        # whatever its gradient, so a few iterations from a good start can end above it
+        cost, x, self.last_fk = best
         return self.unpack(x, bf), RefineInfo(iters, c0 if c0 is not None else cost, cost, iters)

@@ -129,6 +129,26 @@ def test_fused_adam_matches_reference(refs):
     assert ia.cost == pytest.approx(ib.cost, rel=2e-2) and ia.cost < 0.5 * ia.cost_init
 
 
+def test_adam_returns_its_best_iterate_never_worse_than_its_start(refs):
+    """From a good start (here the solution itself, nudged) Adam's first steps move every
+    parameter by about its step size whatever its gradient, so its 5th iterate is worse than
+    its start; the solver returns the best iterate, the fused kernel and the reference alike."""
+    _, R = refs
+    ref = R[True]
+    rng = np.random.default_rng(41)
+    for _ in range(3):
+        st, fd = _frame(ref, rng)
+        good = ref.solve_lm(st, fd, iters=20)[0]
+        for solve in (ref.solve_adam, ref.solve_adam_reference):
+            for n in (1, 5):
+                out, info = solve(good, fd, iters=n, lr=0.02)
+                assert info.cost <= info.cost_init
+                c = ref.evaluate(ref.pack(out), fd, out.betas, jac=False)[0]
+                assert c == pytest.approx(info.cost, rel=1e-12)  # the cost is the returned state's
+                np.testing.assert_allclose(ref.last_fk.kp, ref.kin.forward(out.theta, ref.kin.shape(out.betas)).kp,
+                                           atol=1e-12)  # fmt: skip
+
+
 def test_cholesky_kernel_solves_and_refuses_indefinite():
     rng = np.random.default_rng(2)
     B = rng.normal(size=(30, 30))
