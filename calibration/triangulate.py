@@ -79,7 +79,8 @@ def _residuals_px(Rt: np.ndarray, f_px: np.ndarray, xyz: np.ndarray, xn: np.ndar
 
 
 def _gauss_newton(Rt, xn, w, xyz, iters: int):
-    """Minimise sum_c w_c |proj_c(X) - x_c|^2 over X, batched over N (few iterations)."""
+    """Minimise sum_c w_c^2 |proj_c(X) - x_c|^2 over X, batched over N (few iterations): the
+    squared weights, as the weighted DLT rows (w_c times each view's equations) have them."""
     R = Rt[:, :, :3]
     for _ in range(iters):
         Xc = np.einsum("cij,nj->cni", R, xyz) + Rt[:, None, :, 3]
