@@ -138,6 +138,32 @@ CHANNEL_INDEX_RANGE: dict[str, tuple[int, int, str]] = {
 }
 
 
+#: the servo pulse widths (us) a kind takes as a position, inclusive: outside them the wire
+#: means something else (Maestro target 0 and SSC-32 ``P0``: pulses off) or nothing a servo takes
+PULSE_RANGE_US: dict[str, tuple[float, float, str]] = {
+    "ssc32": (500.0, 2500.0, "the SSC-32 servo pulse range (P0 is pulses off)"),
+    "maestro": (64.0, 4095.75, "what a Maestro takes as a pulse width (target 0 is no pulses; 64 us is the "
+                "smallest Min its channel settings take; 14 bits of quarter-us)"),
+}
+
+
+def command_range(kind: str, unit: str, counts_per_turn: int = 4096) -> tuple[float, float, str] | None:
+    """The commands (in ``unit``) a kind's wire takes as a position, inclusive, and what that
+    range is; None where no such fixed range applies (CAN kinds: their own checks)."""
+    if kind in PULSE_RANGE_US:
+        return PULSE_RANGE_US[kind]
+    if kind == "dynamixel" and counts_per_turn > 0:
+        import math
+
+        per_turn = {"deg": 360.0, "rad": 2 * math.pi, "turns": 1.0}.get(unit)
+        if per_turn is None:
+            return None
+        n = counts_per_turn
+        return (0.0, per_turn * (n - 1) / n, f"one turn of position mode, 0..{n - 1} counts (mocapd never "
+                "sets extended position mode)")
+    return None
+
+
 class ChannelConfig(Section):
     """One output channel of a hardware rig: an SMPL joint angle → a command.
 
@@ -738,6 +764,18 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
                 if c is not None and not lo <= c.index <= hi:
                     probs.add(("outputs", i, "channels", j, "index"),
                               f"{c.index} is out of {lo}..{hi}: a {kind} channel index is the {what}")
+        cpt = raw.get("counts_per_turn", OutputConfig.model_fields["counts_per_turn"].default)
+        for j, ch in enumerate(chans):  # limits the wire would not take as a position
+            c = _valid(ChannelConfig, ch)
+            r = command_range(kind, c.unit, cpt if isinstance(cpt, int) else 0) if c is not None else None
+            if r is None:
+                continue
+            lo, hi, what = r
+            for attr in ("min", "neutral", "max"):
+                v = getattr(c, attr)
+                if not lo <= v <= hi:
+                    probs.add(("outputs", i, "channels", j, attr),
+                              f"{v:g} {c.unit} is outside {lo:g}..{hi:g} {c.unit}: a {kind} {attr} must lie in {what}")
         iface = raw.get("interface")
         if kind in CAN_KINDS and isinstance(iface, str):
             import can.interfaces

@@ -161,7 +161,7 @@ def test_missing_or_unreadable_calibration_is_refused(tmp_path, monkeypatch):
 def test_channel_index_must_fit_the_kinds_wire(tmp_path, kind, unit, good, bad):
     head = CAMERA + f'[[outputs]]\nkind = "{kind}"\nport = "loop://"\n' + (
         'interface = "virtual"\n' if kind in ("odrive", "cubemars") else "")
-    lo, hi = (1000.0, 2000.0) if unit == "us" else (-1.0, 1.0)
+    lo, hi = {"us": (1000.0, 2000.0), "deg": (90.0, 270.0)}.get(unit, (-1.0, 1.0))
     load_config(write(tmp_path, head + channel(good, unit, lo, hi)))
     ((line, k, msg),) = problems(write(tmp_path, head + channel(bad, unit, lo, hi)))
     n = head.count("\n")
@@ -209,7 +209,7 @@ def test_dbc_channel_limits_beyond_the_signal_are_refused_at_load(tmp_path):
 def test_limits_the_wire_cannot_carry_are_refused_at_load(tmp_path):
     p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "maestro"\nport = "loop://"\n' + channel(lo=1000.0, hi=5000.0))
     ((line, k, msg),) = problems(p)  # 5000 us is beyond the Maestro's 14-bit quarter-us target
-    assert (line, k) == (4, "outputs[0]") and "cannot be sent as maestro commands" in msg
+    assert (line, k) == (14, "outputs[0].channels[0].max") and "outside 64..4095.75 us" in msg
 
 
 def test_euler_order_must_name_each_axis_once(tmp_path):
@@ -397,3 +397,42 @@ def test_a_config_without_cameras_is_refused_for_run_only(tmp_path):
     p = write(tmp_path, "[fitting]\niters = 4\n")
     assert problems(p) == [(None, "cameras", "at least one [[cameras]] entry is needed to run")]
     assert _load_config(p).fitting.iters == 4
+
+
+@pytest.mark.parametrize("kind,unit,lo,hi,bad", [
+    ("ssc32", "us", -500.0, 2000.0, ["min"]),  # used to go out as #0P-500
+    ("ssc32", "us", 0.0, 2000.0, ["min"]),  # #0P0 is pulses off, not a position
+    ("ssc32", "us", 500.0, 9000.0, ["neutral", "max"]),
+    ("ssc32", "us", 100.0, 9000.0, ["min", "neutral", "max"]),
+    ("maestro", "us", 0.0, 2000.0, ["min"]),  # target 0 is "stop pulses"
+    ("maestro", "us", 60.0, 2000.0, ["min"]),
+    ("dynamixel", "deg", -90.0, 90.0, ["min"]),  # went out as -1024 counts
+    ("dynamixel", "deg", 90.0, 400.0, ["max"]),  # beyond one turn
+    ("dynamixel", "deg", 90.0, 360.0, ["max"]),  # 4096 counts: one past the turn
+    ("dynamixel", "rad", 1.0, 6.3, ["max"]),
+    ("dynamixel", "turns", -0.5, 0.5, ["min"]),
+])
+def test_servo_limits_must_be_positions_the_wire_takes(tmp_path, kind, unit, lo, hi, bad):
+    head = CAMERA + f'[[outputs]]\nkind = "{kind}"\nport = "loop://"\n'
+    got = problems(write(tmp_path, head + channel(0, unit, lo, hi)))
+    line_of = {"neutral": 12, "min": 13, "max": 14}
+    assert [(line, k) for line, k, _ in got] == sorted((line_of[a], f"outputs[0].channels[0].{a}") for a in bad)
+    assert all("is outside" in msg for *_, msg in got)
+    # built directly (no config file), the driver refuses them too
+    cfg = OutputConfig(kind=kind, port="loop://", channels=[config_mod.ChannelConfig(
+        name="a", index=0, joint="l_elbow", unit=unit, neutral=(lo + hi) / 2, min=lo, max=hi, max_speed=1.0)])
+    from mocapd.drivers.outputs.hardware import make_driver
+
+    with pytest.raises(ConfigError, match="is outside"):
+        make_driver(cfg)
+
+
+@pytest.mark.parametrize("kind,unit,lo,hi", [
+    ("ssc32", "us", 500.0, 2500.0),
+    ("maestro", "us", 64.0, 4095.75),
+    ("dynamixel", "deg", 0.0, 359.9),
+    ("dynamixel", "rad", 0.0, 6.28),
+    ("dynamixel", "turns", 0.0, 0.999),
+])
+def test_servo_limits_at_the_ends_of_the_range_load(tmp_path, kind, unit, lo, hi):
+    load_config(write(tmp_path, CAMERA + f'[[outputs]]\nkind = "{kind}"\nport = "loop://"\n' + channel(0, unit, lo, hi)))

@@ -482,7 +482,7 @@ def test_limits_the_wire_cannot_carry_are_config_errors(kind, update):
     chans = channels(kind, 1)
     chans = [chans[0].model_copy(update=update)]
     cfg = OutputConfig(kind=kind, port="loop://" if kind != "odrive" else "v", interface="virtual", channels=chans)
-    with pytest.raises(ConfigError, match="cannot be sent"):
+    with pytest.raises(ConfigError, match="cannot be sent|is outside"):
         build_sinks([cfg])
 
 
@@ -522,7 +522,7 @@ def test_sinks_put_the_doc_vectors_on_loop():
     s = hw_sink("maestro", chans=[one_channel("maestro", 0, 1500.0, "us", 1000, 2000)], protocol="pololu")
     assert first_targets(s)[-6:] == bytes.fromhex("AA 0C 04 00 70 2E")
     # Dynamixel Sync Write, ID 1 = 150, ID 2 = 170 counts (degrees 150 and 170 * 360/4096)
-    chans = [one_channel("dynamixel", i, c * 360 / 4096, "deg", 0, 360) for i, c in ((1, 150), (2, 170))]
+    chans = [one_channel("dynamixel", i, c * 360 / 4096, "deg", 0, 359) for i, c in ((1, 150), (2, 170))]
     s = hw_sink("dynamixel", chans=chans, baudrate=1_000_000)
     assert first_targets(s).endswith(bytes.fromhex(
         "FF FF FD 00 FE 11 00 83 74 00 04 00 01 96 00 00 00 02 AA 00 00 00 82 87"))
@@ -661,3 +661,27 @@ def test_dynamixel_profile_velocity_can_be_left_out_for_other_series():
     with_pv._tick(0.0)
     assert split_dxl(drain(with_pv))[0][2][:2] == bytes([112, 0])
     with_pv.driver.close()
+
+
+@pytest.mark.parametrize("kind,value", [
+    ("maestro", 0.1),  # rounds to target 0 = "stop pulses"
+    ("maestro", 63.0),
+    ("ssc32", 0.4),  # rounds to P0 = pulses off
+    ("ssc32", 2501.0),
+    ("dynamixel", -0.1),  # count -1
+    ("dynamixel", -1.0),
+    ("dynamixel", 360.0),  # count 4096: past one turn
+])
+def test_no_command_goes_out_as_something_other_than_a_position(kind, value):
+    """The last guard in the encoder, behind the config check and check_wire: a command the wire
+    would not take as a position (Maestro 0, SSC-32 P0, a Dynamixel count outside the turn) is
+    refused, never sent."""
+    from mocapd.daemon.errors import SafetyError
+
+    d = hw_sink(kind, 1).driver
+    with pytest.raises(SafetyError):
+        d.encode(np.array([value]))
+    if kind == "dynamixel" and value < 0:
+        return
+    ok = {"maestro": 64.0, "ssc32": 500.0, "dynamixel": 0.0}[kind]
+    assert d.encode(np.array([ok]))

@@ -201,7 +201,17 @@ class Driver:
         self.link = self._make_link()
 
     def validate(self) -> None:
-        """Encode min, neutral and max once: limits the wire cannot carry are a ConfigError now, not later."""
+        """Encode min, neutral and max once: limits the wire cannot carry (or would not take as a
+        position: :func:`~mocapd.daemon.config.command_range`) are a ConfigError now, not later."""
+        from mocapd.daemon.config import command_range
+
+        for c in self.channels:
+            r = command_range(self.kind, c.unit, getattr(self.cfg, "counts_per_turn", 0))
+            for attr in ("min", "neutral", "max") if r is not None else ():
+                v = float(getattr(c, attr))
+                if not r[0] <= v <= r[1]:
+                    raise ConfigError(f"output {self.cfg.sink_name}: channel {c.name!r} {attr} = {v:g} {c.unit} is "
+                                      f"outside {r[0]:g}..{r[1]:g}: {r[2]}")
         for attr in ("min", "neutral", "max"):
             v = np.array([getattr(c, attr) for c in self.channels], dtype=np.float64)
             try:
@@ -251,6 +261,8 @@ class MaestroDriver(Driver):
 
     def encode(self, commands):
         q = maestro.us_to_quarter(commands)
+        if (q < maestro.MIN_QUARTER_US).any():  # 0 is "no pulses", not a position
+            raise SafetyError(f"maestro targets {q.tolist()} (quarter-us) below {maestro.MIN_QUARTER_US}")
         return maestro.encode_targets(self.cfg.protocol or "compact", self.index, q, self.cfg.device_number)
 
     def open(self):
@@ -280,7 +292,10 @@ class Ssc32Driver(Driver):
 
     def encode(self, commands):
         t = self.cfg.group_time_ms or max(1, int(round(1000.0 / self.cfg.rate_hz)))
-        return ssc32.group_move(self.index, np.rint(commands).astype(np.int64), t)
+        p = np.rint(commands).astype(np.int64)
+        if ((p < ssc32.MIN_PULSE_US) | (p > ssc32.MAX_PULSE_US)).any():  # P0 is "pulses off", not a position
+            raise SafetyError(f"SSC-32 pulses {p.tolist()} outside {ssc32.MIN_PULSE_US}..{ssc32.MAX_PULSE_US} us")
+        return ssc32.group_move(self.index, p, t)
 
     def safe_off(self):
         self.link.write(ssc32.servos_off(self.index))
@@ -305,6 +320,8 @@ class DynamixelDriver(Driver):
 
     def encode(self, commands):
         counts = self._counts(commands)
+        if ((counts < 0) | (counts >= self.cfg.counts_per_turn)).any():  # position mode: one turn
+            raise SafetyError(f"Dynamixel goal counts {counts.tolist()} outside 0..{self.cfg.counts_per_turn - 1}")
         return dynamixel.sync_goal_positions(dict(zip(self.index.tolist(), counts.tolist(), strict=True)),
                                              self.cfg.goal_address)
 
@@ -550,9 +567,9 @@ def budget_table(kinds: Sequence[str] = tuple(DRIVERS), channels: int = 24, rate
     out = []
     for kind in kinds:
         unit = {"maestro": "us", "ssc32": "us", "odrive": "turns", "cubemars": "rad"}.get(kind, "deg")
-        hi = {"us": 2500.0, "turns": 10.0, "rad": 12.0, "deg": 359.0}[unit]
-        chans = [ChannelConfig(name=f"c{i}", index=i + 1, joint="l_elbow", unit=unit, neutral=hi / 2, min=0.0,
-                               max=hi, max_speed=1.0) for i in range(channels)]
+        lo, hi = {"us": (500.0, 2500.0), "turns": (0.0, 10.0), "rad": (0.0, 12.0), "deg": (0.0, 359.0)}[unit]
+        chans = [ChannelConfig(name=f"c{i}", index=i + 1, joint="l_elbow", unit=unit, neutral=(lo + hi) / 2,
+                               min=lo, max=hi, max_speed=1.0) for i in range(channels)]
         if kind == "dbc":
             continue
         cfg = OutputConfig(kind=kind, port="loop://", channels=chans, rate_hz=rate_hz)

@@ -16,6 +16,7 @@ SET_SPEED = 0x87
 SET_MULTIPLE_TARGETS = 0x9F  # Mini Maestro 12/18/24 only
 POLOLU_START = 0xAA
 MAX_QUARTER_US = 0x3FFF  # 14 bits
+MIN_QUARTER_US = 256  # 64 us: the smallest pulse a channel's Min setting takes; a position target is never 0
 
 
 def _lohi(v: int) -> tuple[int, int]:

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+MIN_PULSE_US, MAX_PULSE_US = 500, 2500  # the servo pulse range; P0 is pulses off
+
 
 def group_move(channels: Sequence[int], pulses_us: Sequence[int], time_ms: int | None = None) -> bytes:
     parts = []
