@@ -297,12 +297,18 @@ class OutputConfig(Section):
                 raise ValueError(f"a {k} output needs at least one [[outputs.channels]]")
             if self.port is None:
                 raise ValueError(f"a {k} output needs a port (serial URL or CAN channel)")
-            seen = set()
-            for c in self.channels:
-                key = (c.index, c.signal) if k == "dbc" else c.index
+            seen: dict = {}
+            for j, c in enumerate(self.channels):
+                # dbc: the index only tells channels apart; two channels on one signal would
+                # overwrite each other in the one message (the last one's command sent)
+                key = c.signal if k == "dbc" else c.index
                 if key in seen:
+                    if k == "dbc":
+                        raise ValueError(f"channels[{j}].signal: {c.signal!r} is also the signal of channels"
+                                         f"[{seen[key]}] ({self.channels[seen[key]].name!r}): two channels "
+                                         "cannot write one signal (one of the commands would be lost)")
                     raise ValueError(f"channel index {c.index} used twice")
-                seen.add(key)
+                seen[key] = j
             want = {"maestro": ("us",), "ssc32": ("us",), "dynamixel": ("deg", "rad", "turns"),
                     "odrive": ("turns",), "cubemars": ("rad",)}.get(k)
             for c in self.channels:

@@ -399,6 +399,18 @@ def test_a_config_without_cameras_is_refused_for_run_only(tmp_path):
     assert _load_config(p).fitting.iters == 4
 
 
+def test_two_dbc_channels_cannot_write_one_signal(tmp_path):
+    """Duplicates were keyed by (index, signal): two channels with their own index on one signal
+    passed, and the last one's command overwrote the other's in the message."""
+    (tmp_path / "joint.dbc").write_text(DBC)
+    head = CAMERA + '[[outputs]]\nkind = "dbc"\nport = "v"\ninterface = "virtual"\ndbc = "joint.dbc"\nmessage = "JointCmd"\n'
+    ok = head + channel(0, "deg", -90.0, 90.0, 'signal = "S0"\n') + channel(1, "deg", -90.0, 90.0, 'signal = "S1"\n')
+    load_config(write(tmp_path, ok))
+    ((line, k, msg),) = problems(write(tmp_path, ok.replace('signal = "S1"', 'signal = "S0"')))
+    assert (line, k) == (4, "outputs[0]")
+    assert "channels[1].signal: 'S0' is also the signal of channels[0] ('c0')" in msg
+
+
 @pytest.mark.parametrize("kind,unit,lo,hi,bad", [
     ("ssc32", "us", -500.0, 2000.0, ["min"]),  # used to go out as #0P-500
     ("ssc32", "us", 0.0, 2000.0, ["min"]),  # #0P0 is pulses off, not a position
