@@ -685,3 +685,13 @@ def test_no_command_goes_out_as_something_other_than_a_position(kind, value):
         return
     ok = {"maestro": 64.0, "ssc32": 500.0, "dynamixel": 0.0}[kind]
     assert d.encode(np.array([ok]))
+
+
+def test_ssc32_default_baud_is_the_factory_9600():
+    """The default was 115200; a factory SSC-32 (9600) got garbage. An explicit baudrate is kept."""
+    s = hw_sink("ssc32", 1)
+    assert s.driver.baudrate == 9600
+    s._tick(0.0)
+    assert s.driver.link.serial.baudrate == 9600
+    s.driver.close()
+    assert hw_sink("ssc32", 1, baudrate=115200).driver.baudrate == 115200

@@ -37,7 +37,8 @@ from mocapd.drivers.outputs import cubemars, dynamixel, maestro, odrive, ssc32
 
 log = logging.getLogger(__name__)
 
-DEFAULT_BAUD = {"maestro": 115200, "dynamixel": 57600, "ssc32": 115200,
+# SSC-32: its factory 9600 (the board's BAUD jumpers; 115200 is its fastest)
+DEFAULT_BAUD = {"maestro": 115200, "dynamixel": 57600, "ssc32": 9600,
                 "odrive": 1_000_000, "cubemars": 1_000_000, "dbc": 500_000}
 
 
