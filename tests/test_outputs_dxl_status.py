@@ -225,3 +225,22 @@ def test_status_reads_wait_for_the_replies_at_the_factory_baud_rate():
     finally:
         s._shutdown(0.1)
         bus.close()
+
+
+def test_the_docs_quote_the_wait_the_code_computes():
+    """docs/outputs.md and the status_wait_s docstring said 28 ms for 6 servos at 57600 baud:
+    the replies alone (15.5 ms), without the Sync Read's own wire time the code (rightly)
+    counts. They say the code's 33.5 ms, with its arithmetic."""
+    import re
+
+    from mocapd.drivers.outputs.hardware import DynamixelDriver
+
+    cfg = OutputConfig(kind="dynamixel", port="loop://", baudrate=57600, channels=channels("dynamixel", 6))
+    want = f"{1000 * make_driver(cfg).status_wait_s(6):.1f} ms"
+    assert want == "33.5 ms"
+    docs = (Path(__file__).parent.parent / "docs" / "outputs.md").read_text()
+    text = " ".join(docs.split())
+    said = re.search(r"For 6 servos at 57600 baud.*?waited at most", text).group(0)
+    assert said.endswith(f"= {want} waited at most") and "28 ms" not in text
+    doc = " ".join(DynamixelDriver.status_wait_s.__doc__.split())
+    assert f"= {want} waited at most" in doc and "28 ms" not in doc

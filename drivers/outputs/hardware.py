@@ -350,7 +350,8 @@ class DynamixelDriver(Driver):
         bits a byte) after the factory Return Delay Time of 500 us, with half of that again
         and 5 ms for the USB adapter's latency; at
         least ``status_timeout_ms``. Sending before the replies are in would talk into them on
-        the half-duplex bus (6 servos at 57600 baud: 15.5 ms on the wire, 28 ms waited at
+        the half-duplex bus (6 servos at 57600 baud: the 20-byte Sync Read 3.5 ms, the replies
+        6 x (2.08 + 0.5) = 15.5 ms, 19.0 ms on the wire; 1.5 x 19.0 + 5 = 33.5 ms waited at
         most). The wait ends with the last reply, so only a silent servo costs all of it."""
         ask = (14 + n) * 10 / self.baudrate  # the Sync Read itself is on the wire first
         wire = ask + n * (12 * 10 / self.baudrate + RETURN_DELAY_S)
