@@ -807,6 +807,7 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
             except (MocapError, ValueError, ArithmeticError) as e:
                 probs.add(("outputs", i), str(e))
     _check_file_outputs(data, base, probs)
+    _check_shared_links(data, base, probs)
     return out
 
 
@@ -823,6 +824,71 @@ def _check_file_outputs(data: dict, base: Config, probs: _Problems) -> None:
                       "cannot write one take (give each its own path)")  # fmt: skip
         else:
             seen[p] = i
+
+
+def serial_device(port: str) -> str | None:
+    """The device a serial port URL opens, to compare two outputs' ports (symlinks such as
+    /dev/serial/by-id/... resolved; ``spy://`` unwrapped); None for a URL whose every open is its
+    own (``loop://``) or that names no local device (``socket://``, ``rfc2217://``, ``hwgrep://``)."""
+    if port.startswith("spy://"):
+        port = port[len("spy://"):].split("?", 1)[0]
+    if "://" in port:
+        return None
+    return str(Path(port).expanduser().resolve())
+
+
+def _can_ids(o: OutputConfig) -> set[tuple[bool, int]]:
+    """(extended, arbitration id) of every frame a CAN output sends or reads: an ODrive node's
+    32 CAN Simple command ids, a CubeMars motor's id, a DBC output's message (when its file loads)."""
+    if o.kind == "odrive":
+        return {(False, c.index << 5 | cmd) for c in o.channels for cmd in range(32)}
+    if o.kind == "cubemars":
+        return {(False, c.index) for c in o.channels}
+    if o.kind == "dbc" and o.dbc and o.message:
+        try:
+            import cantools
+
+            m = cantools.database.load_file(o.dbc).get_message_by_name(o.message)
+        except Exception:  # a DBC that does not load is reported by _check_dbc
+            return set()
+        return {(bool(m.is_extended_frame), int(m.frame_id))}
+    return set()
+
+
+def _check_shared_links(data: dict, base: Config, probs: _Problems) -> None:
+    """Two enabled hardware outputs on one serial port would interleave their writes on one
+    device; two on one CAN bus (interface and channel) that use the same arbitration ids would
+    send each other's frames and read each other's replies."""
+    serial: dict[str, tuple[int, str]] = {}
+    can_buses: dict[tuple[str, str], list[tuple[int, str, set]]] = {}
+    for i, raw in enumerate(_entries(data, "outputs")):
+        o = _valid(OutputConfig, raw)
+        if o is None or not o.enabled or o.kind not in HARDWARE_KINDS or not o.port:
+            continue
+        if o.kind in SERIAL_KINDS:
+            dev = serial_device(o.port)
+            if dev is None:
+                continue
+            if dev in serial:
+                k, name = serial[dev]
+                probs.add(("outputs", i, "port"), f"{o.port} is also the port of outputs[{k}] ({name!r}): outputs "
+                          f"{name!r} and {o.sink_name!r} would interleave their writes on one device "
+                          "(put the channels in one output)")  # fmt: skip
+            else:
+                serial[dev] = (i, o.sink_name)
+            continue
+        if o.kind == "dbc" and o.dbc:
+            o = o.model_copy(update={"dbc": str(_resolve(base, o.dbc))})
+        bus = (o.interface or "socketcan", o.port)
+        ids = _can_ids(o)
+        for k, name, other in can_buses.get(bus, []):
+            if both := ids & other:
+                shown = ", ".join(f"0x{a:03X}" for _, a in sorted(both)[:4]) + (", ..." if len(both) > 4 else "")
+                probs.add(("outputs", i, "port"), f"CAN {bus[0]}:{bus[1]} is also the bus of outputs[{k}] ({name!r}) "
+                          f"and outputs {name!r} and {o.sink_name!r} both use arbitration id(s) {shown}: give them "
+                          "other node / motor ids, or their own bus")  # fmt: skip
+                break
+        can_buses.setdefault(bus, []).append((i, o.sink_name, ids))
 
 
 def _check_kind_keys(raw: dict, kind: str, loc: tuple, probs: _Problems) -> None:

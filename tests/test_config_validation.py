@@ -448,3 +448,51 @@ def test_servo_limits_must_be_positions_the_wire_takes(tmp_path, kind, unit, lo,
 ])
 def test_servo_limits_at_the_ends_of_the_range_load(tmp_path, kind, unit, lo, hi):
     load_config(write(tmp_path, CAMERA + f'[[outputs]]\nkind = "{kind}"\nport = "loop://"\n' + channel(0, unit, lo, hi)))
+
+
+def test_two_outputs_on_one_serial_port_are_refused(tmp_path):
+    """Two maestro outputs on one port passed and would interleave their writes on one device;
+    a symlink (/dev/serial/by-id/...) to the same device and a spy:// wrapping it count too.
+    loop:// opens its own loop each time."""
+    dev = tmp_path / "ttyACM0"
+    dev.touch()
+    (tmp_path / "by-id").symlink_to(dev)
+
+    def maestro(name, port):
+        return f'[[outputs]]\nkind = "maestro"\nname = "{name}"\nport = "{port}"\n' + channel(0)
+
+    text = CAMERA + maestro("arms", dev) + maestro("legs", dev)
+    ((line, k, msg),) = problems(write(tmp_path, text))
+    assert (line, k) == (20, "outputs[1].port") and "outputs[0] ('arms')" in msg and "'legs'" in msg
+    ((_line, k, _msg),) = problems(write(tmp_path, CAMERA + maestro("arms", dev) + maestro("legs", tmp_path / "by-id")))
+    assert k == "outputs[1].port"
+    spy = f"spy://{dev}?file={tmp_path / 'wire.txt'}"
+    ssc = f'[[outputs]]\nkind = "ssc32"\nname = "legs"\nport = "{spy}"\n' + channel(0)
+    ((_line, k, _msg),) = problems(write(tmp_path, CAMERA + maestro("arms", dev) + ssc))
+    assert k == "outputs[1].port"
+    load_config(write(tmp_path, CAMERA + maestro("arms", "loop://") + maestro("legs", "loop://")))
+    load_config(write(tmp_path, CAMERA + maestro("arms", dev) + maestro("legs", "loop://")))
+    off = CAMERA + maestro("arms", dev) + maestro("legs", dev).replace('port = ', 'enabled = false\nport = ')
+    load_config(write(tmp_path, off))
+
+
+def test_two_can_outputs_with_one_arbitration_id_on_one_bus_are_refused(tmp_path):
+    def out(kind, name, bus, index, unit, lo, hi):
+        return (f'[[outputs]]\nkind = "{kind}"\nname = "{name}"\nport = "{bus}"\ninterface = "virtual"\n'
+                + channel(index, unit, lo, hi))
+
+    a = out("odrive", "hips", "can0", 3, "turns", -1.0, 1.0)
+    ((line, k, msg),) = problems(write(tmp_path, CAMERA + a + out("odrive", "knees", "can0", 3, "turns", -1.0, 1.0)))
+    assert k == "outputs[1].port" and "outputs[0] ('hips')" in msg and "'knees'" in msg and "0x060" in msg
+    # a CubeMars motor id inside an ODrive node's CAN Simple ids (node 3: 0x060..0x07F)
+    ((_line, k, msg),) = problems(write(tmp_path, CAMERA + a + out("cubemars", "arm", "can0", 0x6C, "rad", -1.0, 1.0)))
+    assert k == "outputs[1].port" and "0x06C" in msg
+    load_config(write(tmp_path, CAMERA + a + out("odrive", "knees", "can0", 4, "turns", -1.0, 1.0)))
+    load_config(write(tmp_path, CAMERA + a + out("odrive", "knees", "can1", 3, "turns", -1.0, 1.0)))
+    load_config(write(tmp_path, CAMERA + a + out("cubemars", "arm", "can0", 1, "rad", -1.0, 1.0)))
+    # a DBC message on an id an ODrive node uses (JointCmd = 100 = 0x064, node 3)
+    (tmp_path / "joint.dbc").write_text(DBC)
+    dbc = out("dbc", "tail", "can0", 0, "deg", -90.0, 90.0).replace(
+        'interface = "virtual"\n', 'interface = "virtual"\ndbc = "joint.dbc"\nmessage = "JointCmd"\n') + 'signal = "S0"\n'
+    ((_line, k, msg),) = problems(write(tmp_path, CAMERA + a + dbc))
+    assert k == "outputs[1].port" and "0x064" in msg
