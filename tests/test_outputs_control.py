@@ -234,3 +234,36 @@ def test_a_sink_reads_its_estop_input_before_leaving_its_estop(tmp_path):
         assert s.sent == 0
     finally:
         s.driver.close()
+
+
+def test_a_refused_clear_through_the_daemon_says_why(tmp_path):
+    """The service's target (a pipeline proxy) has no latch of its own: the reason comes from the
+    hardware sinks' stats (it was always ""), and the reply says the clear did not take."""
+    s = input_sink(tmp_path)
+    (tmp_path / "ESTOP").touch()
+    fan = SinkFanout([s])
+    s._tick(0.0)
+
+    class Proxy:  # the shape of service._PipelineProxy: estopped, estop, clear_estop, stats
+        @property
+        def estopped(self):
+            return fan.estopped
+
+        def estop(self, latched=True):
+            fan.estop(latched)
+
+        def clear_estop(self):
+            fan.clear_estop()
+
+        def stats(self):
+            return {"sinks": fan.stats()}
+
+    px = Proxy()
+    srv = start_control(px, tmp_path / "c.sock", on_clear=px.clear_estop)
+    try:
+        r = send_command("clear", tmp_path / "c.sock", timeout=5.0)
+        assert r["estop"] is True and r["cleared"] is False
+        assert str(tmp_path / "ESTOP") in r["reason"] and r["sinks"]["maestro"]["estop_reason"] == r["reason"]
+    finally:
+        srv.stop()
+        s.driver.close()
