@@ -1237,12 +1237,15 @@ class Pipeline:
         if self._fanout is not None:
             self._fanout.estop(latched=latched)
 
-    def clear_estop(self) -> None:
-        self._estop_flag = False
+    def clear_estop(self) -> bool:
+        """Clear the latched e-stop; False when it did not take (an e-stop input of a sink is
+        still active: the sinks keep it latched and say why)."""
         fn = getattr(self._fanout, "clear_estop", None)
-        if fn is not None:
-            fn()
+        if fn is not None and fn() is False:
+            return False
+        self._estop_flag = False
         log.warning("emergency stop cleared")
+        return True
 
     @property
     def estopped(self) -> bool:

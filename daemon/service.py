@@ -251,10 +251,11 @@ class Service:
             log.error("control socket: %s (mocapd estop will not reach this daemon)", e)
 
     def clear_estop(self) -> None:
-        """Clear the latched e-stop (``mocapd estop --clear``)."""
+        """Clear the latched e-stop (``mocapd estop --clear``); a clear the sinks refuse (an
+        e-stop input still active) leaves it latched, on the preview page too."""
+        if self.pipeline is not None and self.pipeline.clear_estop() is False:
+            return
         self.estop_latched = False
-        if self.pipeline is not None:
-            self.pipeline.clear_estop()
         if self.preview is not None:
             self.preview.set_estop(False)
 

@@ -267,3 +267,32 @@ def test_a_refused_clear_through_the_daemon_says_why(tmp_path):
     finally:
         srv.stop()
         s.driver.close()
+
+
+def test_a_refused_clear_leaves_the_service_and_its_preview_latched():
+    """The sinks refuse a clear while an e-stop input is active: the service must not mark
+    itself (and the preview page) clear, nor the pipeline log "emergency stop cleared"."""
+    from mocapd.daemon.service import Service
+
+    class Pipe:
+        def __init__(self, ok):
+            self.ok = ok
+
+        def clear_estop(self):
+            return self.ok
+
+    class Preview:
+        def __init__(self):
+            self.calls = []
+
+        def set_estop(self, v):
+            self.calls.append(v)
+
+    svc = Service(None, exit_when_done=False)
+    svc.estop_latched, svc.preview = True, Preview()
+    svc.pipeline = Pipe(False)
+    svc.clear_estop()
+    assert svc.estop_latched is True and svc.preview.calls == []
+    svc.pipeline = Pipe(True)
+    svc.clear_estop()
+    assert svc.estop_latched is False and svc.preview.calls == [False]
