@@ -91,7 +91,9 @@ class BodyModel:
     """An SMPL-layout body model with numpy forward passes.
 
     Poses: (T, 72) / (T, 24, 3) local axis-angle, or one pose (72,) / (24, 3)
-    (then T = 1). betas: (B',) or (T, B') with B' <= B (missing ones are 0).
+    (then T = 1). betas: (B',) or (T, B'); B' < B: the missing ones are 0; B' > B: the
+    extra ones must be 0 (so a consumer written for 10 betas may pass zero-padded betas to
+    a model with fewer).
     trans: (3,) or (T, 3). scale: scalar or (T,). Posed point =
     scale * model-space point + trans. Every output has a leading T axis.
     """
@@ -223,7 +225,10 @@ class BodyModel:
             return np.zeros(B)
         b = np.asarray(betas, dtype=np.float64)
         if b.shape[-1] > B:
-            raise ValueError(f"{b.shape[-1]} betas given, the model has {B}")
+            if np.any(b[..., B:] != 0):
+                raise ValueError(f"{b.shape[-1]} betas given, the model has {B} (the extra "
+                                 "ones must be 0)")  # fmt: skip
+            b = b[..., :B]
         if b.shape[-1] < B:
             b = np.concatenate([b, np.zeros(b.shape[:-1] + (B - b.shape[-1],))], -1)
         if b.ndim == 2 and T is not None and b.shape[0] not in (1, T):

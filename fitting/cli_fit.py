@@ -6,8 +6,9 @@ IN (npz): ``kp3d (T, 26, 3)`` metres in camera space (Halpe-26 order); optional
 ``dist`` the 2D points are taken as undistorted (``mocapd keypoints`` writes kp2d in the
 original, distorted image with its camera's ``dist``).
 K must have finite positive fx, fy and last row (0, 0, 1). OUT (npz): ``poses (T, 72)``,
-``betas (10,)`` (the sequence's one shape: its posterior over all frames, the shape
-prior counted once),
+``betas (B,)`` (the sequence's one shape: its posterior over all frames, the shape
+prior counted once; B the body model's number of shape components, 10 for the open body
+and SMPL files),
 ``trans (T, 3)``, ``scale (T,)``, ``kp3d_fit (T, 26, 3)``, ``tracking (T,)``.
 
 Frames are fitted with the streaming fitter (KAMA on the first frame, then warm-started
@@ -241,7 +242,7 @@ def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
     elif smooth and seen.size:
         _bridge(out, seen, body, betas)
     out.pop("shapes")
-    out["betas"] = np.zeros(10) if betas is None else np.asarray(betas, dtype=np.float64)
+    out["betas"] = np.zeros(body.n_betas) if betas is None else np.asarray(betas, dtype=np.float64)
     return out
 
 
@@ -307,7 +308,7 @@ def _run(data: dict, body, cfg, betas, order=None, target=None, done=None) -> di
     trans = np.zeros((T, 3))
     scale = np.zeros(T)
     kpf = np.zeros((T, 26, 3))
-    shapes = np.zeros((T, 10))
+    shapes = np.zeros((T, fitter.betas.size))
     tracking = [""] * T
     for t in range(T) if order is None else order:
         extra = {}
@@ -331,7 +332,7 @@ def _run(data: dict, body, cfg, betas, order=None, target=None, done=None) -> di
             done[t] = FitState(p.pose_aa, fitter.betas, p.scale, p.trans_m)
     return {"poses": poses, "trans": trans, "scale": scale, "kp3d_fit": kpf,
             "tracking": np.array(tracking), "shapes": shapes,
-            "betas": np.pad(fitter.betas[:10], (0, max(0, 10 - fitter.betas.size)))}  # fmt: skip
+            "betas": fitter.betas}  # fmt: skip
 
 
 def main(args) -> int:

@@ -40,7 +40,7 @@ import numpy as np
 
 from mocapd.fitting.kama import Kama, sanitize
 from mocapd.fitting.refine import FitState, FrameData, Refiner, View
-from mocapd.fitting.types import N_BETAS, N_JOINTS, BodyPose, Keypoints3D
+from mocapd.fitting.types import N_JOINTS, BodyPose, Keypoints3D
 
 __all__ = ["StreamingFitter", "MIN_KEYPOINTS", "OUTLIER_M", "REINIT_RMS_M", "views_for"]
 
@@ -269,13 +269,10 @@ class StreamingFitter:
     ) -> BodyPose:
         if fk is None:
             fk = self._forward(st.theta, st.betas)
-        betas = np.zeros(N_BETAS)
-        nb = min(N_BETAS, st.betas.size)
-        betas[:nb] = st.betas[:nb]
         return BodyPose(
             timestamp_ns=kp.timestamp_ns,
             pose_aa=st.theta,
-            betas=betas,
+            betas=st.betas,  # (B,): the body model's own, so keypoints_m = body.keypoints(...)
             trans_m=st.trans,
             scale=st.scale,
             joints_m=st.scale * fk.g + st.trans,

@@ -119,7 +119,8 @@ class BodyPose:
     """One fitted SMPL-layout body pose.
 
     pose_aa: (24, 3) local axis-angle per SMPL joint, radians.
-    betas: (10,) shape coefficients.
+    betas: (B,) shape coefficients, B the body model's own number (``BodyModel.n_betas``: 10
+        for the open body and SMPL files).
     trans_m: (3,) global translation, metres, in ``frame``.
     scale: global scale applied about the origin of the model (1.0 = as built).
     joints_m: (24, 3) posed joint positions, metres, in ``frame``.
@@ -141,7 +142,10 @@ class BodyPose:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pose_aa", _ro(self.pose_aa, (N_JOINTS, 3), "pose_aa"))
-        object.__setattr__(self, "betas", _ro(self.betas, (N_BETAS,), "betas"))
+        b = np.asarray(self.betas)
+        if b.ndim != 1 or b.size == 0:
+            raise ValueError(f"betas must have shape (B,) with B >= 1, got {b.shape}")
+        object.__setattr__(self, "betas", _ro(b, b.shape, "betas"))
         object.__setattr__(self, "trans_m", _ro(self.trans_m, (3,), "trans_m"))
         object.__setattr__(self, "joints_m", _ro(self.joints_m, (N_JOINTS, 3), "joints_m"))
         object.__setattr__(self, "keypoints_m", _ro(self.keypoints_m, (N_KP, 3), "keypoints_m"))

@@ -134,8 +134,26 @@ def test_shapes_and_single_pose(toy):
     assert toy.rest_keypoints().shape == (26, 3)
     with pytest.raises(ValueError):
         toy.keypoints(np.zeros(71))
-    with pytest.raises(ValueError):
-        toy.keypoints(np.zeros(72), betas=np.zeros(11))
+    with pytest.raises(ValueError, match="11 betas given, the model has 10"):
+        toy.keypoints(np.zeros(72), betas=np.r_[np.zeros(10), 0.5])
+
+
+@pytest.mark.parametrize("n_betas", [4, 10])
+def test_longer_betas_with_zero_extras(n_betas):
+    """Betas beyond the model's B are accepted when they are 0 (a 10-wide consumer of a
+    4-beta model's poses, zero-padded), and equal the model's own; non-zero ones are refused."""
+    m = make_toy_body(n_betas=n_betas)
+    poses, b10 = _rand(3)
+    own = b10[:n_betas]
+    padded = np.r_[own, np.zeros(6)]
+    for f in ("keypoints", "joints", "vertices"):
+        np.testing.assert_allclose(getattr(m, f)(poses, padded), getattr(m, f)(poses, own), atol=1e-12)
+    np.testing.assert_allclose(m.keypoints(poses, np.tile(padded, (len(poses), 1))), m.keypoints(poses, own), atol=1e-12)
+    np.testing.assert_allclose(m.rest_joints(padded), m.rest_joints(own), atol=1e-12)
+    bad = padded.copy()
+    bad[-1] = 1e-3
+    with pytest.raises(ValueError, match=f"{n_betas + 6} betas given, the model has {n_betas}"):
+        m.keypoints(poses, bad)
 
 
 def test_betas_change_height(toy):

@@ -397,6 +397,32 @@ def test_lost_frames_are_bridged_without_the_sweep_too(tmp_path, body_file, caps
     np.testing.assert_allclose(z["kp3d_fit"], again, atol=1e-9)  # the bridged frames' keypoints too
 
 
+@pytest.mark.parametrize("n_betas", [4, 16])
+@pytest.mark.parametrize("extra", [[], ["--iters", "0"], ["--no-smooth"], ["--no-shape"]])
+def test_out_betas_are_the_body_models_own(tmp_path, n_betas, extra):
+    """A body model of B != 10 shape components (with a lost frame): OUT's betas are (B,), so
+    body.keypoints(OUT's poses, betas, trans, scale) is kp3d_fit (before: always 10, so a
+    4-beta model's raised, --iters 0 crashed in the bridge, a 16-beta model's lost 10-15)."""
+    body = make_toy_body(n_betas=n_betas)
+    path = save_body_model(body, tmp_path / f"b{n_betas}.npz", dtype=np.float64)
+    T = 8
+    th = np.zeros((T, 24, 3))
+    th[:, 0] = [np.pi, 0.0, 0.0]
+    th[:, 4, 0] = np.linspace(0.2, 1.0, T)
+    kp = body.keypoints(th.reshape(T, 72), np.linspace(-1.5, 1.5, n_betas), [0.0, 0.9, 3.5])
+    conf = np.ones((T, 26))
+    conf[4] = 0.0
+    inp, out = tmp_path / "in.npz", tmp_path / "out.npz"
+    np.savez(inp, kp3d=kp, conf=conf)
+    assert main(["fit", str(inp), "--out", str(out), "--body", str(path), *extra]) == 0
+    z = np.load(out)
+    assert z["betas"].shape == (n_betas,)
+    again = body.keypoints(z["poses"], z["betas"], z["trans"], z["scale"])
+    np.testing.assert_allclose(again, z["kp3d_fit"], atol=1e-9)
+    if n_betas > 10 and extra in ([], ["--no-smooth"]):  # the shape fitted (not KAMA only)
+        assert np.abs(z["betas"][10:]).max() > 0.01
+
+
 def test_a_text_file_is_named_as_not_an_npz(tmp_path, capsys):
     (tmp_path / "notes.npz").write_text("hello\n")
     assert main(["fit", str(tmp_path / "notes.npz"), "--out", str(tmp_path / "o.npz")]) == 2

@@ -255,6 +255,27 @@ def test_shape_is_estimated_then_fixed(toy, monkeypatch):
     assert f.fit(Keypoints3D(timestamp_ns=9, xyz_m=xyz, conf=np.ones(26))).tracking == "tracking"
 
 
+@pytest.mark.parametrize("n_betas", [4, 16])
+def test_pose_betas_are_the_models_own(n_betas):
+    """A body model of B != 10 shape components: BodyPose.betas is (B,), all of the fitted
+    shape (before: always 10, so a 16-beta model's betas 10-15 were dropped and keypoints_m
+    was not body.keypoints of the pose's own fields; a 4-beta model's could not be passed back)."""
+    body = make_toy_body(n_betas=n_betas)
+    th, trans = _motion(6, seed=4)
+    betas = np.linspace(-1.5, 1.5, n_betas)
+    f = StreamingFitter(body, FittingConfig(iters=5, solver="lm", w_shape=0.1))
+    for t in range(6):
+        conf = np.ones(26) if t != 2 else np.zeros(26)  # one frame lost: the held pose
+        p = f.fit(Keypoints3D(timestamp_ns=t, xyz_m=body.keypoints(th[t], betas, trans[t])[0], conf=conf))
+        assert p.betas.shape == (n_betas,)
+        np.testing.assert_array_equal(p.betas, f.betas)
+        kp = body.keypoints(p.pose_aa, p.betas, p.trans_m, p.scale)[0]
+        np.testing.assert_allclose(p.keypoints_m, kp, atol=1e-9)
+        np.testing.assert_allclose(p.joints_m, body.joints(p.pose_aa, p.betas, p.trans_m, p.scale)[0], atol=1e-9)
+    if n_betas > 10:
+        assert np.abs(p.betas[10:]).max() > 0.01  # the components past 10 are fitted and kept
+
+
 def test_views_gate_2d_outliers(toy):
     """A 2D keypoint far from its own 3D keypoint's projection (the view the triangulation
     outvoted) gets no weight; the others keep theirs."""
