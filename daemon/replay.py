@@ -7,7 +7,7 @@ byte-identical POSES.npz on every run. ``--realtime`` plays the files at
 their recorded timing through the live (dropping) pipeline, like a camera.
 
 POSES.npz (written with fixed zip metadata, uncompressed, no pickles):
-``poses (T,72)``, ``betas (10,)``, ``trans (T,3)``, ``scale (T,)``,
+``poses (T,72)``, ``betas (B,)`` (the body model's B; 10 zeros when no frame got a pose), ``trans (T,3)``, ``scale (T,)``,
 ``kp2d (C,T,26,2)``, ``kp2d_conf (C,T,26)``, ``kp3d (T,26,3)``,
 ``kp3d_conf (T,26)``, ``timestamps_ns (T,)``, ``tracking (T,)`` (str:
 tracking / lost / reacquired / none), plus ``cameras (C,)``, ``frame``,

@@ -1,10 +1,10 @@
 """AMASS-style npz of a pose sequence.
 
 Keys: ``poses`` (T, 72) local axis-angle (SMPL order, radians), ``trans``
-(T, 3) metres, ``betas`` (10,) (the median over the sequence: a streaming fit
+(T, 3) metres, ``betas`` (B,) (the body model's B, 10 for the open body and SMPL; the median over the sequence: a streaming fit
 settles its shape over the first frames), ``mocap_framerate``
 (float, from ``fps`` or the median timestamp step), ``gender`` (str). Extra
-keys readers can ignore: ``betas_per_frame`` (T, 10), ``timestamps_ns`` (T,), ``scale`` (T,) (mocapd's
+keys readers can ignore: ``betas_per_frame`` (T, B), ``timestamps_ns`` (T,), ``scale`` (T,) (mocapd's
 global scale: posed point = scale * model point + trans; 1.0 for plain
 SMPL), ``tracking`` (T,) str. Non-finite poses are skipped.
 

@@ -19,7 +19,7 @@ docs/architecture.md):
 - per pose, ``{"type": "pose", "schema": "mocapd.pose/1", "seq": int,
   "timestamp_ns": int, "tracking": "tracking" | "lost" | "reacquired",
   "frame": "world" | "camera:<name>", "pose": {"pose_aa": [24][3] rad,
-  "betas": [10], "trans_m": [3], "scale": float}, "joints": [24][3] m,
+  "betas": [B] (the body model's, 10 for the open body), "trans_m": [3], "scale": float}, "joints": [24][3] m,
   "keypoints": [26][3] m}``. Non-finite numbers are sent as null.
 """
 
