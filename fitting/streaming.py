@@ -33,12 +33,14 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 
 import numpy as np
 
 from mocapd.fitting.kama import Kama, sanitize
+from mocapd.fitting.kinematics import FKState
 from mocapd.fitting.refine import FitState, FrameData, Refiner, View
 from mocapd.fitting.types import N_JOINTS, BodyPose, Keypoints3D
 
@@ -129,6 +131,50 @@ def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
     return views
 
 
+# One rotation at a time, in plain floats (numpy's batched conversions cost 40-90 us for a
+# single rotation; the compiled ones must not be called on the numpy path): quaternions xyzw.
+def _quat(aa) -> tuple[float, float, float, float]:
+    x, y, z = float(aa[0]), float(aa[1]), float(aa[2])
+    t = math.sqrt(x * x + y * y + z * z)
+    k = 0.5 - t * t / 48.0 if t < 1e-6 else math.sin(0.5 * t) / t
+    return (x * k, y * k, z * k, math.cos(0.5 * t))
+
+
+def _quat_mul(a, b) -> tuple[float, float, float, float]:
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)  # fmt: skip
+
+
+def _quat_rotvec(q) -> np.ndarray:
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    x, y, z, w = x / n, y / n, z / n, w / n
+    if w < 0:
+        x, y, z, w = -x, -y, -z, -w
+    s = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 / w * (1.0 - s * s / (3.0 * w * w)) if s < 1e-9 else 2.0 * math.atan2(s, w) / s
+    return np.array([x * k, y * k, z * k])
+
+
+def _quat_matrix(q) -> np.ndarray:
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])  # fmt: skip
+
+
+def _rotvec_nearest(v: np.ndarray, ref) -> np.ndarray:
+    """:func:`mocapd.fitting.rotations.rotvec_nearest` for one rotation."""
+    t = math.sqrt(float(v @ v))
+    if t < 1e-12:
+        return v
+    a = v / t
+    n = round((float(a @ np.asarray(ref, dtype=np.float64)) - t) / (2.0 * math.pi))
+    return a * (t + 2.0 * math.pi * n)
+
+
 class StreamingFitter:
     """One person, one call per frame; see the module docstring.
 
@@ -152,6 +198,8 @@ class StreamingFitter:
         self.refiner = Refiner(self.body, fit_shape=c.fit_shape, **kw)
         self._refiner_fixed = Refiner(self.body, fit_shape=False, **kw) if c.fit_shape else None
         self.shape_frames = int(SHAPE_FRAMES if shape_frames is None else shape_frames)
+        kin = self.kama.kin  # the rest pelvis is linear in the betas: its rows of the shape map
+        self._j0_base, self._j0_lin = kin._shape_base[:3].copy(), kin._shape_lin[:3].copy()
         self._betas0 = np.zeros(self.refiner.nb)
         if betas is not None:  # a known shape: the start (fit_shape) or fixed (not fit_shape)
             b = np.asarray(betas, dtype=np.float64).ravel()[: self.refiner.nb]
@@ -309,12 +357,27 @@ class StreamingFitter:
         warm = self._prev is not None and not self._lost and self.cfg.iters > 0
         sp = None if self._shape_fixed else (self._betas, self._shape_prec)
         if warm:
-            init = self._prev
-            fd = FrameData(X, conf, views, theta_prev=self._prev.theta, shape_prior=sp)
+            start = self._prev
         else:
             tracking = "reacquired" if self._lost else "tracking"
-            init = self._kama(X, conf, timings)
-            fd = FrameData(X, conf, views, shape_prior=sp)
+            start = self._kama(X, conf, timings)
+        # The frame is fitted in the body's own axes: those of the start's root orientation Q
+        # (X = Q X'; each view's R becomes R Q). Every term of the loss is the same there, but
+        # the root's axis-angle starts at 0 instead of anywhere up to pi (an upright person
+        # in a camera frame is a turn by pi), so an LM step on it means the same turn
+        # whatever the world's axes, and the temporal term on the root becomes the angle
+        # between the two orientations. Before, the same keypoints in a z-up and a y-up
+        # world gave local poses 0.01-0.03 rad apart, more where the fit is ambiguous.
+        # (KAMA only, nothing is refined: no frame to change)
+        qs = _quat(start.theta[0]) if self.cfg.iters > 0 else None
+        if qs is not None:
+            Q = _quat_matrix(qs)
+            X = X @ Q
+            views = [dataclasses.replace(v, R=v.R @ Q) for v in views]
+            init = self._to_frame(start, Q)
+        else:
+            init = start
+        fd = FrameData(X, conf, views, theta_prev=init.theta if warm else None, shape_prior=sp)
         t1 = time.perf_counter()
         st, fk = self._solve(init, fd)
         if warm and (rms := self._rms(st, fk, X, conf)) > REINIT_RMS_M:
@@ -330,11 +393,41 @@ class StreamingFitter:
         if not (finite and np.isfinite(st.scale)):
             log.warning("refinement diverged (non-finite); using KAMA's solution")
             st, fk = self._kama(X, conf, timings), None
-        self._prev = st
         self._lost = False
         self._update_shape(st, fd)
+        if qs is not None:
+            st, fk = self._from_frame(st, fk, qs, Q, start.theta[0])
+        self._prev = st
         timings["fit"] = (time.perf_counter() - t0) * 1e3
         return self._pose(kp, st, tracking, timings, fk)
+
+    def _j0(self, betas) -> np.ndarray:
+        """The model's rest pelvis for ``betas`` (the root's pivot)."""
+        b = np.zeros(self._j0_lin.shape[1])
+        bb = np.asarray(betas, dtype=np.float64).ravel()[: b.size]
+        b[: bb.size] = bb
+        return self._j0_base + self._j0_lin @ b
+
+    def _to_frame(self, st: FitState, Q: np.ndarray) -> FitState:
+        """``st`` in the axes of its own root orientation Q (a point x there is Q x in the
+        world; the root's axis-angle becomes 0). The root turns about the pelvis (model J0,
+        posed at scale J0 + trans), so trans' = Q^T trans + scale (Q^T - I) J0."""
+        th = np.array(st.theta, dtype=np.float64)
+        th[0] = 0.0
+        j0 = self._j0(st.betas)
+        return FitState(th, st.betas, st.scale, Q.T @ st.trans + st.scale * (Q.T @ j0 - j0))
+
+    def _from_frame(self, st: FitState, fk, qs, Q: np.ndarray, near: np.ndarray):
+        """:meth:`_to_frame` undone (``qs``: Q as a quaternion), for the state and its
+        model-space kinematics; the root's axis-angle the one nearest ``near`` (the start's),
+        so a sequence stays continuous through angles near pi."""
+        th = np.array(st.theta, dtype=np.float64)
+        th[0] = _rotvec_nearest(_quat_rotvec(_quat_mul(qs, _quat(th[0]))), near)
+        j0 = self._j0(st.betas)
+        out = FitState(th, st.betas, st.scale, Q @ st.trans + st.scale * (Q @ j0 - j0))
+        if fk is not None:  # model space: M = Q (M' - J0) + J0
+            fk = FKState(None, None, (fk.g - j0) @ Q.T + j0, (fk.kp - j0) @ Q.T + j0)
+        return out, fk
 
     def _gate_outliers(self, st: FitState, fk, fd: FrameData) -> FrameData | None:
         """The frame's data without the 3D keypoints the fitted body cannot reach (farther

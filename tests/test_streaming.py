@@ -325,3 +325,43 @@ def test_shape_prior_counts_once_per_person(toy):
     # stays at w_shape, to rounding) and well above it where the keypoints do see the shape
     ev = np.linalg.eigvalsh(f.shape_precision)
     assert ev.min() > cfg.w_shape - 1e-9 and ev.max() > 2 * cfg.w_shape
+
+
+def test_the_fit_does_not_depend_on_the_worlds_axes(toy):
+    """The same person seen by the same cameras in a world turned by Qw (a z-up and a y-up
+    calibration of one rig): the same local pose, shape and scale, and the world pose turned
+    by Qw. The fit runs in the body's own axes; before, the root's axis-angle (anywhere up to
+    pi) made LM steps and the temporal term depend on the world's axes (0.01-0.03 rad)."""
+    from mocapd.fitting.body_model import BodyModel
+
+    body = BodyModel(toy.v_template + [0.01, -0.24, 0.03], toy.shapedirs, toy.J_regressor, toy.weights,
+                     toy.parents, toy.faces, toy.kp_regressor, name="pelvis-off-origin")  # fmt: skip
+    rng = np.random.default_rng(17)
+    th, trans = _motion(25, seed=4)
+    from mocapd.fitting.rotations import rotmat_to_rotvec
+
+    th[:, 0] = rotmat_to_rotvec(np.stack([rotvec_to_rotmat(np.array([0.0, 0.05 * t, 0.0])) for t in range(25)]))
+    trans = trans - [0, 0, 3.5]  # world frame, y up
+    Qw = rotvec_to_rotmat(np.array([-np.pi / 2, 0.0, 0.0])) @ rotvec_to_rotmat(np.array([0.0, 0.0, 0.7]))
+    cams = {}
+    for i, (rv, tv) in enumerate([([0, 0.3, 0], [0, -0.9, 3.5]), ([0, -1.1, 0], [0.4, -0.9, 3.2])]):
+        cams[f"c{i}"] = CameraModel(f"c{i}", K=[[800, 0, 640], [0, 800, 360], [0, 0, 1]], dist=[0, 0, 0, 0, 0],
+                                    size_wh=(1280, 720), R=rotvec_to_rotmat(np.array(rv, float)), t=tv)  # fmt: skip
+    cams_b = {k: CameraModel(k, K=c.K, dist=c.dist, size_wh=c.size_wh, R=c.R @ Qw.T, t=c.t) for k, c in cams.items()}
+    fa = StreamingFitter(body, FittingConfig(iters=5, solver="lm"))
+    fb = StreamingFitter(body, FittingConfig(iters=5, solver="lm"))
+    worst = 0.0
+    for t in range(25):
+        xyz = body.keypoints(th[t], None, trans[t])[0] + rng.normal(scale=0.015, size=(26, 3))
+        uv = np.stack([c.project(xyz) for c in cams.values()]) + rng.normal(scale=2.0, size=(2, 26, 2))
+        ka = Keypoints3D(timestamp_ns=t, xyz_m=xyz, conf=np.ones(26), frame="world", seq=t,
+                         cameras=("c0", "c1"), uv_px=uv, uv_conf=np.ones((2, 26)))  # fmt: skip
+        kb = Keypoints3D(timestamp_ns=t, xyz_m=xyz @ Qw.T, conf=np.ones(26), frame="world", seq=t,
+                         cameras=("c0", "c1"), uv_px=uv, uv_conf=np.ones((2, 26)))  # fmt: skip
+        pa, pb = fa.fit(ka, cams), fb.fit(kb, cams_b)
+        worst = max(worst, np.abs(pa.pose_aa[1:] - pb.pose_aa[1:]).max())
+        np.testing.assert_allclose(pb.joints_m, pa.joints_m @ Qw.T, atol=1e-6)
+        np.testing.assert_allclose(rotvec_to_rotmat(pb.pose_aa[0]), Qw @ rotvec_to_rotmat(pa.pose_aa[0]), atol=1e-6)
+        np.testing.assert_allclose(pb.betas, pa.betas, atol=1e-6)
+        assert pb.scale == pytest.approx(pa.scale, abs=1e-7)
+    assert worst < 1e-6
