@@ -61,6 +61,9 @@ SHAPE_FRAMES = 30
 # LM stops early when an accepted step lowers the cost by less than this fraction (a warm
 # start often converges in 2-3 iterations; same accuracy on bench/fitting.py's motions).
 LM_TOL = 0.01
+# Frames are fitted in axes of a recent root orientation (StreamingFitter.fit); they are
+# re-anchored at the previous solution once the root has turned this far from them.
+REANCHOR_RAD = 0.5
 # L2D's pixel unit: the keypoint regressor's input crop, as the paper's 2D keypoints are (the
 # perception's landmark model sees the person in a 256-px square ROI that is 1.25x the
 # person's extent). So the balance between L2D and the priors and L3D does not depend on a
@@ -277,6 +280,7 @@ class StreamingFitter:
     def reset(self) -> None:
         """Forget the previous solution and the shape estimate (the next frame starts from KAMA)."""
         self._prev: FitState | None = None
+        self._prev_q = None  # (Q as a quaternion, the last solution in Q's axes, Q)
         self._lost = False
         self._betas = self._betas0.copy()
         self._n_shape = 0
@@ -341,7 +345,7 @@ class StreamingFitter:
         frame has too few keypoints."""
         self._switch_if_ready()
         if prior is not None:
-            self._prev, self._lost = prior, False
+            self._prev, self._lost, self._prev_q = prior, False, None
         t0 = time.perf_counter()
         X, conf = sanitize(kp.xyz_m, kp.conf, self.cfg.min_conf)
         if np.count_nonzero(conf) < MIN_KEYPOINTS:
@@ -361,22 +365,27 @@ class StreamingFitter:
         else:
             tracking = "reacquired" if self._lost else "tracking"
             start = self._kama(X, conf, timings)
-        # The frame is fitted in the body's own axes: those of the start's root orientation Q
+        # The frame is fitted in the body's own axes: those of a recent root orientation Q
         # (X = Q X'; each view's R becomes R Q). Every term of the loss is the same there, but
-        # the root's axis-angle starts at 0 instead of anywhere up to pi (an upright person
+        # the root's axis-angle stays near 0 instead of anywhere up to pi (an upright person
         # in a camera frame is a turn by pi), so an LM step on it means the same turn
-        # whatever the world's axes, and the temporal term on the root becomes the angle
-        # between the two orientations. Before, the same keypoints in a z-up and a y-up
-        # world gave local poses 0.01-0.03 rad apart, more where the fit is ambiguous.
-        # (KAMA only, nothing is refined: no frame to change)
-        qs = _quat(start.theta[0]) if self.cfg.iters > 0 else None
-        if qs is not None:
-            Q = _quat_matrix(qs)
+        # whatever the world's axes, and the temporal term on the root is the angle between
+        # the two orientations. Q is kept while the root stays within REANCHOR_RAD of it, so
+        # the warm start is the last solution as it was (its kinematics are reused). Before,
+        # the same keypoints in a z-up and a y-up world gave local poses 0.01-0.03 rad apart,
+        # more where the fit is ambiguous. (KAMA only, nothing refined: no frame to change.)
+        qs = None
+        init = start
+        if self.cfg.iters > 0:
+            pq = self._prev_q if warm else None
+            if pq is not None and float(pq[1].theta[0] @ pq[1].theta[0]) < REANCHOR_RAD**2:
+                qs, init, Q = pq
+            else:
+                qs = _quat(start.theta[0])
+                Q = _quat_matrix(qs)
+                init = self._to_frame(start, Q)
             X = X @ Q
             views = [dataclasses.replace(v, R=v.R @ Q) for v in views]
-            init = self._to_frame(start, Q)
-        else:
-            init = start
         fd = FrameData(X, conf, views, theta_prev=init.theta if warm else None, shape_prior=sp)
         t1 = time.perf_counter()
         st, fk = self._solve(init, fd)
@@ -395,7 +404,9 @@ class StreamingFitter:
             st, fk = self._kama(X, conf, timings), None
         self._lost = False
         self._update_shape(st, fd)
+        self._prev_q = None
         if qs is not None:
+            self._prev_q = (qs, st, Q)  # the solution in the axes it was fitted in
             st, fk = self._from_frame(st, fk, qs, Q, start.theta[0])
         self._prev = st
         timings["fit"] = (time.perf_counter() - t0) * 1e3
