@@ -205,7 +205,11 @@ class StreamingFitter:
         self._j0_base, self._j0_lin = kin._shape_base[:3].copy(), kin._shape_lin[:3].copy()
         self._betas0 = np.zeros(self.refiner.nb)
         if betas is not None:  # a known shape: the start (fit_shape) or fixed (not fit_shape)
-            b = np.asarray(betas, dtype=np.float64).ravel()[: self.refiner.nb]
+            b = np.asarray(betas, dtype=np.float64).ravel()
+            if np.any(b[self.refiner.nb :] != 0):  # as BodyModel: extra betas must be 0
+                raise ValueError(f"{b.size} betas given, the body model has {self.refiner.nb} "
+                                 "(the extra ones must be 0)")  # fmt: skip
+            b = b[: self.refiner.nb]
             self._betas0[: b.size] = b
         self.compile_s: float | None = None  # how long the warm-up took (None: not done)
         self.compile_error: BaseException | None = None
@@ -363,7 +367,8 @@ class StreamingFitter:
         if warm:
             start = self._prev
         else:
-            tracking = "reacquired" if self._lost else "tracking"
+            # (reacquired: after a loss of someone tracked before, not a first acquisition)
+            tracking = "reacquired" if self._lost and self._prev is not None else "tracking"
             start = self._kama(X, conf, timings)
         # The frame is fitted in the body's own axes: those of a recent root orientation Q
         # (X = Q X'; each view's R becomes R Q). Every term of the loss is the same there, but

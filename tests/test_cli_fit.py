@@ -320,8 +320,8 @@ def test_smoothing_bridges_gaps_and_keeps_the_ends(tmp_path, body_file):
     assert main([*args, "--out", str(raw), "--no-smooth"]) == 0
     z, r = np.load(out), np.load(raw)
     assert list(z["tracking"][[0, 1, 8, 9, 10, 15]]) == ["lost"] * 6
-    assert list(z["tracking"]) == list(r["tracking"])  # reacquired at 2 and 11, as the live fit says
-    assert z["tracking"][2] == z["tracking"][11] == "reacquired"
+    assert list(z["tracking"]) == list(r["tracking"])  # as the live fit says:
+    assert z["tracking"][2] == "tracking" and z["tracking"][11] == "reacquired"  # first acquired at 2
     x = z["trans"][:, 0]  # the person walks along +x
     assert x[7] < x[8] < x[9] < x[10] < x[11]
     np.testing.assert_allclose(z["trans"][[0, 1]], z["trans"][[2, 2]], atol=0.01)

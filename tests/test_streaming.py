@@ -365,3 +365,16 @@ def test_the_fit_does_not_depend_on_the_worlds_axes(toy):
         np.testing.assert_allclose(pb.betas, pa.betas, atol=1e-6)
         assert pb.scale == pytest.approx(pa.scale, abs=1e-7)
     assert worst < 1e-6
+
+
+def test_a_first_acquisition_is_tracking_not_reacquired_and_known_betas_are_checked(toy):
+    th, trans = _motion(4, seed=2)
+    f = StreamingFitter(toy, FittingConfig(iters=3))
+    assert f.fit(_kp(toy, th[0], trans[0], 0, conf=np.zeros(26))).tracking == "lost"  # nobody yet
+    assert f.fit(_kp(toy, th[1], trans[1], 1)).tracking == "tracking"  # nothing was acquired before
+    assert f.fit(_kp(toy, th[2], trans[2], 2, conf=np.zeros(26))).tracking == "lost"
+    assert f.fit(_kp(toy, th[3], trans[3], 3)).tracking == "reacquired"
+    nb = f.refiner.nb
+    StreamingFitter(toy, FittingConfig(iters=0), betas=np.r_[np.full(nb, 0.1), 0.0, 0.0])  # zero extras: fine
+    with pytest.raises(ValueError, match="extra ones must be 0"):
+        StreamingFitter(toy, FittingConfig(iters=0), betas=np.r_[np.full(nb, 0.1), 0.5])
