@@ -104,7 +104,7 @@ def test_recover_verb(tmp_path, capsys):
 
 
 def test_torn_last_record_is_dropped(tmp_path):
-    w = AmassWriter(tmp_path / "t.npz", fps=50)
+    w = AmassWriter(tmp_path / "t.npz", fps=100)  # the poses' own rate
     for p in _poses(12):
         w.write(p)
     w.flush()
@@ -115,7 +115,7 @@ def test_torn_last_record_is_dropped(tmp_path):
     assert len(read_journal(j)[1]) == 11
     out, _ = recover(j)
     z = np.load(out)
-    assert z["poses"].shape == (11, 72) and float(z["mocap_framerate"]) == 50.0
+    assert z["poses"].shape == (11, 72) and float(z["mocap_framerate"]) == 100.0
 
 
 def test_a_live_take_is_not_touched(tmp_path):
@@ -135,13 +135,14 @@ def test_a_live_take_is_not_touched(tmp_path):
     for p in _poses(4, t0=10**9):
         a.write(p)
     a.close()
-    assert np.load(tmp_path / "take.npz")["poses"].shape == (9, 72)
+    z = np.load(tmp_path / "take.npz")
+    assert z["poses"][~z["filled"]].shape == (9, 72)  # the 5 + 4 poses (the second 1 s later: a gap filled)
     assert not list(tmp_path.glob("*.partial"))
 
 
 def test_memory_stays_flat_and_the_journal_keeps_up(tmp_path, monkeypatch):
     monkeypatch.setattr(amass, "FLUSH_S", 1e9)  # only the frame count flushes here
-    w = AmassWriter(tmp_path / "m.npz", fps=30)
+    w = AmassWriter(tmp_path / "m.npz", fps=100)
     for k, p in enumerate(_poses(200)):
         w.write(p)
         assert len(w._buf) < amass.FLUSH_FRAMES
@@ -286,7 +287,7 @@ def test_a_full_disk_keeps_the_take_and_the_journal_whole(tmp_path, monkeypatch)
     s.stop(2.0)
     z = np.load(tmp_path / "full.npz")
     t = np.concatenate([[p.timestamp_ns for p in _poses(40, t0=k * 10**9)] for k in range(3)])
-    np.testing.assert_array_equal(z["timestamps_ns"], t)
+    np.testing.assert_array_equal(z["timestamps_ns"][~z["filled"]], t)  # every pose (the gaps between filled)
     assert set(z["tracking"]) == {"tracking", "lost"}
     assert sorted(p.name for p in tmp_path.iterdir()) == ["full.npz"]
 

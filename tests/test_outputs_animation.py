@@ -520,13 +520,37 @@ def test_bvh_skeleton_is_the_settled_shape(tmp_path):
     assert len(parse_bvh((tmp_path / "short.bvh").read_text())[2]) == 1
 
 
+def test_amass_frames_are_on_the_same_uniform_grid_as_bvh(tmp_path):
+    """AMASS readers play `poses` at `mocap_framerate`: dropped frames are filled (marked in
+    `filled`), each pose keeps its own slot, and the BVH of the same poses has as many frames."""
+    from mocapd.drivers.outputs.amass import AmassWriter
+    from mocapd.drivers.outputs.bvh import BvhWriter
+
+    rng = np.random.default_rng(6)
+    dt = 16_666_667
+    keep = [k for k in range(50) if k not in (12, 13, 30)]
+    poses = [make_pose(random_pose_aa(rng, 0.4), trans=(0.01 * k, 0.9, 0.0), t_ns=5 + k * dt) for k in keep]
+    aw, bw = AmassWriter(tmp_path / "g.npz"), BvhWriter(tmp_path / "g.bvh")
+    for p in poses:
+        aw.write(p)
+        bw.write(p)
+    aw.close()
+    bw.close()
+    z = np.load(tmp_path / "g.npz")
+    assert z["poses"].shape == (50, 72) and float(z["mocap_framerate"]) == pytest.approx(60.0, rel=1e-6)
+    assert list(np.nonzero(z["filled"])[0]) == [12, 13, 30] and len(parse_bvh((tmp_path / "g.bvh").read_text())[2]) == 50
+    np.testing.assert_allclose(z["poses"][keep], [p.pose_aa.ravel() for p in poses], atol=1e-12)
+    np.testing.assert_allclose(z["trans"][12], z["trans"][11] + (z["trans"][14] - z["trans"][11]) / 3, atol=1e-12)
+    np.testing.assert_allclose(np.diff(z["timestamps_ns"]), dt, atol=1)
+
+
 def test_amass_betas_are_the_sequence_median(tmp_path):
     from mocapd.drivers.outputs.amass import AmassWriter
     from mocapd.fitting.types import BodyPose
 
     w = AmassWriter(tmp_path / "b.npz", fps=30)
     for k in range(5):
-        p = make_pose(t_ns=k)
+        p = make_pose(t_ns=k * 33_333_333)
         w.write(BodyPose(**{**{f: getattr(p, f) for f in p.__slots__}, "betas": np.full(10, float(k in (0, 1)))}))
     w.close()
     z = np.load(tmp_path / "b.npz")

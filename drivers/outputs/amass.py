@@ -48,6 +48,7 @@ from mocapd.daemon.errors import RecordingError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import to_yup
 from mocapd.drivers.outputs.takes import take_path
+from mocapd.drivers.outputs.timegrid import grid_spacing, interpolate_rotvecs, resample_plan
 
 log = logging.getLogger(__name__)
 
@@ -76,29 +77,42 @@ def _record_dtype(n_betas: int) -> np.dtype:
                      ("betas", "<f8", (n_betas,)), ("tracking", f"S{_TRACKING_BYTES}")])  # fmt: skip
 
 
-def _framerate(fps: float | None, t_ns: np.ndarray) -> float:
-    if fps:
-        return float(fps)
-    d = np.diff(t_ns.astype(np.float64)) * 1e-9
-    d = d[d > 0]
-    return float(1.0 / np.median(d)) if len(d) else 30.0
+def _npz_arrays(rec: np.ndarray, fps: float | None, n_betas: int) -> dict[str, np.ndarray]:
+    """The npz's arrays for journal records ``rec``, on a uniform time grid (as BVH's:
+    :mod:`timegrid`; ``mocap_framerate`` is the grid's rate): a pose at its own slot as it
+    is, the slots of a gap interpolated (``filled`` marks them; their ``timestamps_ns`` and
+    ``tracking`` between and of the poses around them), a pose in a slot already taken
+    left out."""
+    T = len(rec)
+    t = rec["t"].astype(np.int64)
+    dt = grid_spacing(t, fps)
+    a, b, w, filled = resample_plan(t, dt)
+    poses = rec["poses"].reshape(T, 24, 3)
+    wv = w[:, None]
+    betas = rec["betas"].reshape(T, n_betas)
+    betas = (1 - wv) * betas[a] + wv * betas[b]
+    return {
+        "poses": interpolate_rotvecs(poses[a], poses[b], w[:, None]).reshape(-1, 72),
+        "trans": (1 - wv) * rec["trans"][a] + wv * rec["trans"][b],
+        "betas": np.median(betas, axis=0) if len(a) else np.zeros(n_betas),
+        "betas_per_frame": betas,
+        "mocap_framerate": np.float64(1.0 / dt),
+        "timestamps_ns": np.round((1 - w) * t[a] + w * t[b]).astype(np.int64),
+        "scale": ((1 - w) * rec["scale"][a] + w * rec["scale"][b]).astype(np.float64),
+        "tracking": np.array([s.decode("ascii", "replace") for s in rec["tracking"][a]], dtype=str),
+        "filled": filled,
+    }
 
 
 def _write_npz(path: Path, rec: np.ndarray, fps: float | None, gender: str, n_betas: int) -> None:
-    """The npz of records ``rec`` (the journal's dtype), atomically (a temporary file of
-    this process beside it, then rename)."""
-    T = len(rec)
+    """The npz of records ``rec`` (the journal's dtype; :func:`_npz_arrays`), atomically (a
+    temporary file of this process beside it, then rename)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{_HOST}.{os.getpid()}.tmp")
-    betas = rec["betas"].reshape(T, n_betas)
+    arrays = _npz_arrays(rec, fps, n_betas)
     try:
         with open(tmp, "wb") as f:
-            np.savez(f, poses=rec["poses"].reshape(T, 72), trans=rec["trans"].reshape(T, 3),
-                     betas=np.median(betas, axis=0) if T else np.zeros(n_betas),
-                     betas_per_frame=betas, mocap_framerate=np.float64(_framerate(fps, rec["t"])),
-                     gender=np.array(gender), timestamps_ns=rec["t"].astype(np.int64),
-                     scale=rec["scale"].astype(np.float64),
-                     tracking=np.array([s.decode("ascii", "replace") for s in rec["tracking"]], dtype=str))  # fmt: skip
+            np.savez(f, gender=np.array(gender), **arrays)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -152,12 +166,13 @@ def _lock_same_file(fd: int, path: Path, block: bool) -> bool:
         return False
 
 
-def _same_take(npz: Path, rec: np.ndarray) -> bool:
+def _same_take(npz: Path, rec: np.ndarray, fps: float | None, n_betas: int) -> bool:
     """``npz`` already holds exactly these records' frames (a crash after the npz was
     renamed into place, before its journal was removed)."""
     try:
         with np.load(npz) as z:
-            return np.array_equal(z["timestamps_ns"], rec["t"]) and np.array_equal(z["poses"], rec["poses"])
+            want = _npz_arrays(rec, fps, n_betas)
+            return np.array_equal(z["timestamps_ns"], want["timestamps_ns"]) and np.array_equal(z["poses"], want["poses"])
     except (OSError, KeyError, ValueError):
         return False
 
@@ -183,7 +198,7 @@ def recover(journal: Path) -> tuple[Path | None, str]:
         if rec is None or not len(rec):
             journal.unlink(missing_ok=True)
             return None, "no frame in it: removed"
-        if final.exists() and _same_take(final, rec):
+        if final.exists() and _same_take(final, rec, head.get("fps"), int(head["n_betas"])):
             journal.unlink(missing_ok=True)
             return final, ""
         dest = take_path(final, reserve=JOURNAL_SUFFIX, self_reserved=journal)

@@ -27,6 +27,7 @@ from mocapd.daemon.errors import RecordingError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import LEAVES, rest_offsets, to_yup
 from mocapd.drivers.outputs.takes import take_path
+from mocapd.drivers.outputs.timegrid import TimeGrid, grid_spacing, interpolate_rotvecs
 from mocapd.fitting import rotations as rot
 from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS
 
@@ -34,7 +35,6 @@ log = logging.getLogger(__name__)
 ORDER = "zxy"
 _FRAMES_W = 10
 END_SITE_M = 0.05
-MAX_FILL_S = 10.0  # a longer gap between poses restarts the time grid instead of being filled
 
 
 def hierarchy(offsets_m: np.ndarray) -> str:
@@ -108,12 +108,11 @@ class BvhWriter:
 
     BVH frames are evenly spaced (``Frame Time``), poses are not: a live
     pipeline drops frames it cannot fit in time. So every pose goes to the
-    slot of a fixed time grid nearest its timestamp: spacing ``1 / fps``, or
-    without ``fps`` the median interval of the first ``settle`` poses. Slots
-    a gap skipped are filled by interpolating between the poses around it
-    (``filled``); a pose that falls in an already written slot is left out
-    (``merged``: a pose rate above ``fps``); a silence longer than
-    :data:`MAX_FILL_S` is not filled: the grid restarts at the next pose.
+    slot of a fixed time grid nearest its timestamp (:mod:`timegrid`: spacing
+    ``1 / fps``, or from the first poses); slots a gap skipped are filled by
+    interpolating between the poses around it (``filled``); a pose that falls
+    in an already written slot is left out (``merged``: a pose rate above
+    ``fps``); after a long silence the grid restarts at the next pose.
     """
 
     def __init__(self, path: str | Path, fps: float | None = None, settle: int = 30) -> None:
@@ -128,14 +127,12 @@ class BvhWriter:
         self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # (t_ns, pose_aa, joints) until the skeleton is set
         self._offsets: list[np.ndarray] = []
         self._frames_at = 0
-        self._dt = 1.0 / 30.0  # the grid's spacing (s), fixed when the file starts
-        self._t0 = 0  # the grid's origin (ns)
-        self._slot = -1  # the last slot written
-        self._last: tuple[np.ndarray, np.ndarray] | None = None  # (quaternions (24, 4), root) of that slot
+        self._grid: TimeGrid | None = None  # fixed when the file starts
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # (pose_aa, root) of the last slot written
 
     def _start(self) -> None:
         off = np.median(np.array(self._offsets), axis=0)
-        self._dt = self._grid_spacing()
+        self._grid = TimeGrid(grid_spacing([t for t, _, _ in self._pending], self.fps))
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self._f = open(self.path, "w+", encoding="ascii", newline="\n")  # noqa: SIM115 - kept open
@@ -145,49 +142,27 @@ class BvhWriter:
         self._f.write("MOTION\n")
         self._frames_at = self._f.tell() + len("Frames: ")
         self._f.write(f"Frames: {0:0{_FRAMES_W}d}\n")
-        self._f.write(f"Frame Time: {self._dt:12.8f}\n")
+        self._f.write(f"Frame Time: {self._grid.dt:12.8f}\n")
         for t, aa, J in self._pending:
             self._emit(t, aa, J[0])
         self._pending.clear()
 
-    def _grid_spacing(self) -> float:
-        if self.fps:
-            return 1.0 / self.fps
-        if len(self._pending) >= 2:
-            t = np.array([t for t, _, _ in self._pending], dtype=np.float64) * 1e-9
-            d = np.diff(t)
-            d = d[d > 0]
-            if len(d):
-                # the median interval counts the window's slots (a dropped frame is two of
-                # them); its span over that count is the spacing, free of the jitter's bias
-                n = round((t[-1] - t[0]) / float(np.median(d)))
-                return (t[-1] - t[0]) / n if n >= 1 else float(np.median(d))
-        return 1.0 / 30.0
-
     def _emit(self, t_ns: int, aa: np.ndarray, root: np.ndarray) -> None:
         """Write the pose at its grid slot, the slots of a gap before it interpolated."""
-        q = rot.rotvec_to_quat(aa)
-        if self._last is None:
-            self._t0, k = t_ns, 0
-        else:
-            k = round((t_ns - self._t0) * 1e-9 / self._dt)
-            if k <= self._slot:
-                self.merged += 1
-                return
-            if (k - self._slot - 1) * self._dt > MAX_FILL_S:  # a long silence: not filled
-                k = self._slot + 1
-                self._t0 = t_ns - round(k * self._dt * 1e9)
-            q0, r0 = self._last
-            n = k - self._slot
+        n = self._grid.place(t_ns)
+        if n == 0:
+            self.merged += 1
+            return
+        if self._last is not None:
+            aa0, r0 = self._last
             for m in range(1, n):
                 w = m / n
-                self._f.write(motion_line(rot.quat_to_rotvec(rot.quat_nlerp(q0, q, w)), (1 - w) * r0 + w * root))
+                self._f.write(motion_line(interpolate_rotvecs(aa0, aa, w), (1 - w) * r0 + w * root))
                 self.filled += 1
                 self.frames += 1
         self._f.write(motion_line(aa, root))
         self.frames += 1
-        self._slot = k
-        self._last = (q, np.array(root, dtype=np.float64))
+        self._last = (aa, np.array(root, dtype=np.float64))
 
     def write(self, pose) -> bool:
         if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
