@@ -628,7 +628,7 @@ class Pipeline:
         fc = cfg.filter
         self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
-        self._pose_filter_aa: np.ndarray | None = None  # (24, 3) the filter's last input
+        self._pose_filter_q: np.ndarray | None = None  # (24, 4) the filter's last input rotations
         self._jump_gate = JumpGate(fc.max_jump_m, fc.max_speed_mps, fc.jump_hold_frames) if fc.max_jump_m > 0 else None
         self._jump_frame: str | None = None
         self._jumps = 0  # keypoints held out by the jump gate
@@ -1142,7 +1142,7 @@ class Pipeline:
                 if self.tracking.state == "lost":
                     self.fitter.reset()
                     self._pose_filter.reset()
-                    self._pose_filter_aa = None
+                    self._pose_filter_q = None
                 try:
                     pose = self.fitter.fit(kp3d, self._fit_cameras(kp3d) or None)
                 except Exception as e:
@@ -1210,18 +1210,24 @@ class Pipeline:
     def _filter_pose(self, pose: BodyPose) -> BodyPose:
         if pose.frame != getattr(self, "_pose_filter_frame", None):
             self._pose_filter.reset()
-            self._pose_filter_aa = None
+            self._pose_filter_q = None
             self._pose_filter_frame = pose.frame
-        aa = np.asarray(pose.pose_aa, dtype=np.float64).reshape(24, 3)
-        if self._pose_filter_aa is not None:
-            # the same rotations, nearest the last input: a root near pi (an upright person
-            # in a camera frame) whose estimate flips between the axis a and -a (a fit from
-            # KAMA after a warm one) would otherwise be filtered through a wrong rotation
-            aa = rot.rotvec_nearest(aa, self._pose_filter_aa)
-        self._pose_filter_aa = aa
-        vec = np.concatenate([aa.ravel(), pose.trans_m, [pose.scale]])
+        # Rotations are filtered as quaternions (each on the side of the last one: q and -q
+        # are one rotation), not as axis-angle vectors: a root near pi (an upright person in
+        # a camera frame) flips between the axis a and -a from one estimate to another, and a
+        # body turning round grows any continuous axis-angle towards 2 pi, where noise decides
+        # the axis; componentwise filtering of either went through wrong rotations. Filtered
+        # as 2q, whose vector part moves at about the angular speed (rad/s): the unit the
+        # filter's beta was tuned in. The result takes the input's axis-angle form.
+        aa_in = np.asarray(pose.pose_aa, dtype=np.float64).reshape(24, 3)
+        q = rot.rotvec_to_quat(aa_in)
+        if self._pose_filter_q is not None:
+            q = np.where((q * self._pose_filter_q).sum(-1, keepdims=True) < 0, -q, q)
+        self._pose_filter_q = q
+        vec = np.concatenate([2.0 * q.ravel(), pose.trans_m, [pose.scale]])
         f = self._pose_filter(vec, pose.timestamp_ns)
-        aa, trans, scale = f[:72].reshape(24, 3), f[72:75], float(f[75])
+        aa = rot.rotvec_nearest(rot.quat_to_rotvec(f[:96].reshape(24, 4)), aa_in)
+        trans, scale = f[96:99], float(f[99])
         body = self._body
         if body is None:
             return dataclasses.replace(pose, pose_aa=aa, trans_m=trans, scale=scale)

@@ -35,7 +35,7 @@ import numpy as np
 
 from mocapd.daemon.errors import MocapError
 from mocapd.fitting.refine import FitState
-from mocapd.fitting.rotations import quat_nlerp, quat_to_rotvec, rotvec_to_quat
+from mocapd.fitting.rotations import quat_nlerp, quat_to_rotvec, rotvec_nearest, rotvec_to_quat
 from mocapd.fitting.streaming import MIN_KEYPOINTS
 
 log = logging.getLogger(__name__)
@@ -243,6 +243,13 @@ def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
         _bridge(out, seen, body, betas)
     out.pop("shapes")
     out["betas"] = np.zeros(body.n_betas) if betas is None else np.asarray(betas, dtype=np.float64)
+    # the same rotations, each joint's axis-angle in the form nearest the frame before (the
+    # passes' means and interpolations give the principal form, so a root near pi flipped
+    # between the axis a and -a from frame to frame): OUT is continuous through pi
+    P = out["poses"].reshape(-1, 24, 3)
+    for t in range(1, P.shape[0]):
+        P[t] = rotvec_nearest(P[t], P[t - 1])
+    out["poses"] = P.reshape(-1, 72)
     return out
 
 

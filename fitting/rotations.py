@@ -177,19 +177,27 @@ def rotmat_to_rotvec(R) -> np.ndarray:
     return quat_to_rotvec(rotmat_to_quat(R))
 
 
-def rotvec_nearest(aa, ref) -> np.ndarray:
-    """The axis-angle (..., 3) of the same rotations as ``aa`` nearest ``ref`` (..., 3).
+NEAREST_MAX_ANGLE = 1.5 * np.pi
 
-    A rotation by t about a is also a rotation by t + 2 pi n about a for every integer n
-    (n = -1: 2 pi - t about -a). Angles near pi, where an upright person's root lies in a
-    camera frame (y down), flip between a and -a from one estimate to the next; picking
-    the equivalent nearest the previous value keeps a sequence continuous, so it can be
-    filtered or interpolated component by component."""
+
+def rotvec_nearest(aa, ref, max_angle: float = NEAREST_MAX_ANGLE) -> np.ndarray:
+    """The axis-angle (..., 3) of the same rotations as ``aa`` nearest ``ref`` (..., 3),
+    among the forms whose angle is at most ``max_angle``.
+
+    A rotation by t in [0, pi] about a is also one by 2 pi - t about -a. Angles near pi,
+    where an upright person's root lies in a camera frame (y down), flip between the two
+    from one estimate to the next; the form nearest the previous value keeps a sequence
+    continuous through pi. Bounded (by default 1.5 pi), so that a turn that goes on comes
+    back to the principal form at 0.5 pi, where the axis is well defined, instead of growing
+    to 2 pi, where a rotation near identity has an axis that noise decides."""
     aa, ref = _f64(aa), _f64(ref)
-    t = np.linalg.norm(aa, axis=-1, keepdims=True)
-    a = aa / np.where(t < _SMALL, 1.0, t)
-    n = np.round(((a * ref).sum(-1, keepdims=True) - t) / (2.0 * np.pi))
-    return np.where(t < _SMALL, aa, a * (t + 2.0 * np.pi * n))
+    p = quat_to_rotvec(rotvec_to_quat(aa))  # the principal form, angle in [0, pi]
+    t = np.linalg.norm(p, axis=-1, keepdims=True)
+    a = p / np.where(t < _SMALL, 1.0, t)
+    other = a * (t - 2.0 * np.pi)
+    use = (2.0 * np.pi - t <= max_angle) & (
+        np.linalg.norm(other - ref, axis=-1, keepdims=True) < np.linalg.norm(p - ref, axis=-1, keepdims=True))
+    return np.where(use & (t >= _SMALL), other, p)
 
 
 def quat_nlerp(q0, q1, w) -> np.ndarray:

@@ -42,6 +42,7 @@ import numpy as np
 from mocapd.fitting.kama import Kama, sanitize
 from mocapd.fitting.kinematics import FKState
 from mocapd.fitting.refine import FitState, FrameData, Refiner, View
+from mocapd.fitting.rotations import NEAREST_MAX_ANGLE
 from mocapd.fitting.types import N_JOINTS, BodyPose, Keypoints3D
 
 __all__ = ["StreamingFitter", "MIN_KEYPOINTS", "OUTLIER_M", "REINIT_RMS_M", "views_for"]
@@ -169,13 +170,14 @@ def _quat_matrix(q) -> np.ndarray:
 
 
 def _rotvec_nearest(v: np.ndarray, ref) -> np.ndarray:
-    """:func:`mocapd.fitting.rotations.rotvec_nearest` for one rotation."""
+    """:func:`mocapd.fitting.rotations.rotvec_nearest` for one principal axis-angle ``v``
+    (angle in [0, pi], as :func:`_quat_rotvec` gives)."""
     t = math.sqrt(float(v @ v))
-    if t < 1e-12:
+    if t < 1e-12 or 2.0 * math.pi - t > NEAREST_MAX_ANGLE:
         return v
-    a = v / t
-    n = round((float(a @ np.asarray(ref, dtype=np.float64)) - t) / (2.0 * math.pi))
-    return a * (t + 2.0 * math.pi * n)
+    other = v * ((t - 2.0 * math.pi) / t)
+    ref = np.asarray(ref, dtype=np.float64)
+    return other if float((other - ref) @ (other - ref)) < float((v - ref) @ (v - ref)) else v
 
 
 class StreamingFitter:

@@ -445,3 +445,29 @@ def test_bad_distortion_refused(tmp_path, body_file, capsys, dist, what):
     np.savez(inp, kp3d=kp, kp2d=np.zeros((2, 26, 2)), K=K, dist=np.array(dist))
     assert _fit(inp, tmp_path / "o.npz", body_file) == 2
     _one_error_line(capsys, what)
+
+
+def test_out_poses_are_continuous_through_pi(tmp_path):
+    """An upright person in a camera frame: the root is a turn by ~pi. OUT's axis-angle must
+    not flip between the axis a and -a from frame to frame (the same rotation, but a jump of
+    ~2 pi for anyone who interpolates or filters the vectors)."""
+    from mocapd.fitting import load_body_model
+    from mocapd.fitting.rotations import rotvec_to_rotmat
+
+    body = load_body_model("open")
+    T = 40
+    rng = np.random.default_rng(8)
+    th = np.zeros((T, 24, 3))
+    for t in range(T):  # facing the camera, swaying a little about the vertical
+        R = rotvec_to_rotmat(np.array([np.pi, 0.0, 0.0])) @ rotvec_to_rotmat(np.array([0.0, 0.3 * np.sin(t / 5), 0.0]))
+        from mocapd.fitting.rotations import rotmat_to_rotvec
+
+        th[t, 0] = rotmat_to_rotvec(R)
+    trans = np.tile([0.0, 0.2, 3.0], (T, 1))
+    kp = body.keypoints(th.reshape(T, 72), None, trans) + rng.normal(scale=0.005, size=(T, 26, 3))
+    np.savez(tmp_path / "in.npz", kp3d=kp)
+    assert main(["fit", str(tmp_path / "in.npz"), "--out", str(tmp_path / "out.npz")]) == 0
+    z = np.load(tmp_path / "out.npz")
+    root = z["poses"][:, :3]
+    np.testing.assert_allclose(rotvec_to_rotmat(root), rotvec_to_rotmat(th[:, 0]), atol=0.2)
+    assert np.linalg.norm(np.diff(root, axis=0), axis=1).max() < 0.3

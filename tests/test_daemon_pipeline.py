@@ -405,6 +405,39 @@ def test_pose_filter_keeps_a_root_near_pi_upright():
     assert len(angle) == 40 and angle.min() > 170
 
 
+def test_pose_filter_follows_a_body_turning_round():
+    """A body turning round and round: its root's axis-angle comes back to the principal
+    form once per turn (StreamingFitter keeps it within 1.5 pi). The filter works on
+    quaternions, so the filtered root follows the turn with the filter's lag only; filtered
+    as vectors it went through rotations far from the body's at each change of form."""
+    from mocapd.fitting import rotations as rot
+    from mocapd.fitting.toy_body import make_toy_body
+
+    class Turning(FakeFitter):
+        def fit(self, kp, cameras=None):
+            p = super().fit(kp, cameras)
+            aa = p.pose_aa.copy()
+            aa[0] = rot.rotmat_to_rotvec(rot.rotvec_to_rotmat(np.array([0.0, 0.12 * kp.seq, 0.0])))
+            self.prev = aa[0] if not hasattr(self, "prev") else rot.rotvec_nearest(aa[0], self.prev)
+            aa[0] = self.prev
+            return dataclasses.replace(p, pose_aa=aa)
+
+    fitter = Turning()
+    fitter.body = make_toy_body()
+    out = []
+    pipe = Pipeline(config(1, filter={"enabled": True, "target": "pose", "min_cutoff_hz": 3.0, "beta": 0.0}),
+                    make_components(FakeRig(fps=60, n_frames=160, file_time=True), [FakeSink(queue_len=200)], fitter),
+                    lossless=True, on_result=out.append)
+    pipe.start()
+    assert pipe.wait_done(10)
+    pipe.stop(2)
+    got = [r.pose for r in out if r.pose is not None]
+    raw = [rot.rotvec_to_rotmat(np.array([0.0, 0.12 * p.seq, 0.0])) for p in got]
+    err = [np.degrees(np.arccos(np.clip((np.trace(a.T @ rot.rotvec_to_rotmat(p.pose_aa[0])) - 1) / 2, -1, 1)))
+           for a, p in zip(raw, got, strict=True)]
+    assert len(got) == 160 and max(err) < 30  # the lag of a 3 Hz filter at 7 rad/s
+
+
 def test_a_frame_the_fitter_calls_lost_is_not_published_as_tracking():
     """Fewer usable keypoints than the fitter needs: it holds its last pose and says "lost"
     (``min_tracked_keypoints`` may be set below the fitter's own minimum); the pipeline

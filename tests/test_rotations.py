@@ -221,8 +221,29 @@ def test_rotvec_nearest_is_the_same_rotation_nearest_the_reference():
     ref = -a * (2 * np.pi - t) + rng.normal(scale=0.05, size=(500, 3))  # near the other form
     got = rt.rotvec_nearest(v, ref)
     np.testing.assert_allclose(rt.rotvec_to_rotmat(got), rt.rotvec_to_rotmat(v), atol=1e-12)
-    for n in (-1, 0, 1, 2):  # no equivalent a (t + 2 pi n) is nearer the reference
-        alt = a * (t + 2 * np.pi * n)
-        assert (np.linalg.norm(got - ref, axis=1) <= np.linalg.norm(alt - ref, axis=1) + 1e-12).all()
-    np.testing.assert_allclose(rt.rotvec_nearest(v, v), v, atol=1e-15)  # already nearest: unchanged
+    ang = np.linalg.norm(got, axis=1)
+    assert ang.max() <= 1.5 * np.pi + 1e-12
+    for alt in (v, -a * (2 * np.pi - t)):  # of the forms within 1.5 pi, none is nearer
+        ok = np.linalg.norm(alt, axis=1) <= 1.5 * np.pi
+        assert (np.linalg.norm(got - ref, axis=1)[ok] <= np.linalg.norm(alt - ref, axis=1)[ok] + 1e-12).all()
+    np.testing.assert_allclose(rt.rotvec_nearest(v, v), v, atol=1e-12)  # already nearest: unchanged
     assert np.all(rt.rotvec_nearest(np.zeros(3), np.array([3.0, 0, 0])) == 0)
+
+
+def test_rotvec_nearest_through_full_turns_is_continuous_and_bounded():
+    """A body turning round and round: chained to the previous value, the axis-angle crosses
+    pi smoothly and comes back to the principal form at 1.5 pi, once per turn, never
+    near 2 pi (where noise decides the axis of a rotation near identity)."""
+    rng = np.random.default_rng(3)
+    phi = np.linspace(0, 6 * np.pi, 600)
+    tilt = rng.normal(scale=0.02, size=(600, 3))
+    R = rt.rotvec_to_rotmat(np.stack([np.zeros(600), phi, np.zeros(600)], -1)) @ rt.rotvec_to_rotmat(tilt)
+    out = [rt.rotmat_to_rotvec(R[0])]
+    for k in range(1, 600):
+        out.append(rt.rotvec_nearest(rt.rotmat_to_rotvec(R[k]), out[-1]))
+    out = np.array(out)
+    np.testing.assert_allclose(rt.rotvec_to_rotmat(out), R, atol=1e-9)
+    step = np.linalg.norm(np.diff(out, axis=0), axis=1)
+    big = step > 1.0
+    assert np.linalg.norm(out, axis=1).max() <= 1.5 * np.pi + 1e-9
+    assert big.sum() == 3 and np.all(np.abs(step[big] - 2 * np.pi) < 0.3) and step[~big].max() < 0.35

@@ -378,3 +378,23 @@ def test_a_first_acquisition_is_tracking_not_reacquired_and_known_betas_are_chec
     StreamingFitter(toy, FittingConfig(iters=0), betas=np.r_[np.full(nb, 0.1), 0.0, 0.0])  # zero extras: fine
     with pytest.raises(ValueError, match="extra ones must be 0"):
         StreamingFitter(toy, FittingConfig(iters=0), betas=np.r_[np.full(nb, 0.1), 0.5])
+
+
+def test_the_root_stays_continuous_and_bounded_through_full_turns(toy):
+    """A person turning round twice about the world's up axis: the root's axis-angle crosses
+    pi smoothly and comes back to the principal form once per turn (at 1.5 pi), never growing
+    to 2 pi, where a rotation near identity has an axis that noise decides (before the bound
+    it drifted there and flipped at random)."""
+    from mocapd.fitting.rotations import rotmat_to_rotvec
+
+    T = 80
+    th, trans = _motion(T, seed=6)
+    phi = np.linspace(0, 4 * np.pi, T)
+    th[:, 0] = rotmat_to_rotvec(np.stack([rotvec_to_rotmat(np.array([0.0, p, 0.0])) for p in phi]))
+    trans = trans - [0, 0, 3.5]
+    f = StreamingFitter(toy, FittingConfig(iters=5))
+    root = np.array([f.fit(_kp(toy, th[t], trans[t], t, frame="world")).pose_aa[0] for t in range(T)])
+    np.testing.assert_allclose(rotvec_to_rotmat(root), rotvec_to_rotmat(th[:, 0]), atol=0.05)
+    step = np.linalg.norm(np.diff(root, axis=0), axis=1)
+    assert np.linalg.norm(root, axis=1).max() <= 1.5 * np.pi + 1e-9
+    assert (step > 1.0).sum() == 2 and step[step <= 1.0].max() < 0.4
