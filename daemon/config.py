@@ -759,7 +759,9 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
     out = []
     for i, raw in enumerate(_entries(data, "outputs")):
         n0 = len(probs.items)
-        kind = raw.get("kind")
+        # a kind that is not a string (a list, a table) is refused by the schema; the checks
+        # below look kinds up in tables, so they treat it as no kind rather than crash on it
+        kind = raw.get("kind") if isinstance(raw.get("kind"), str) else None
         if user_keys and kind in OUTPUT_KEYS:
             _check_kind_keys(raw, kind, ("outputs", i), probs)
         chans = raw.get("channels") if isinstance(raw.get("channels"), list) else []

@@ -496,3 +496,24 @@ def test_two_can_outputs_with_one_arbitration_id_on_one_bus_are_refused(tmp_path
         'interface = "virtual"\n', 'interface = "virtual"\ndbc = "joint.dbc"\nmessage = "JointCmd"\n') + 'signal = "S0"\n'
     ((_line, k, msg),) = problems(write(tmp_path, CAMERA + a + dbc))
     assert k == "outputs[1].port" and "0x064" in msg
+
+
+@pytest.mark.parametrize("key, value, where", [
+    ("kind", '["maestro"]', "outputs[0].kind"),
+    ("kind", '{ name = "maestro" }', "outputs[0].kind"),
+    ("port", '["loop://"]', "outputs[0].port"),
+    ("interface", "{ a = 1 }", "outputs[0].interface"),
+    ("channels", '"l_elbow"', "outputs[0].channels"),
+])
+def test_a_wrong_type_in_an_output_is_a_problem_not_a_crash(tmp_path, capsys, key, value, where):
+    """`kind = ["maestro"]` crashed check-config (TypeError: unhashable type: 'list', the kind
+    looked up in the per-kind tables before the schema had refused it)."""
+    lines = {"kind": '"maestro"', "port": '"loop://"', "interface": None, "channels": None}
+    lines[key] = value
+    head = "".join(f"{k} = {v}\n" for k, v in lines.items() if v is not None)
+    chans = "" if key == "channels" else channel(0)
+    p = write(tmp_path, CAMERA + "[[outputs]]\n" + head + chans)
+    rc, out = check_config(capsys, p)
+    n = 5 + [k for k, v in lines.items() if v is not None].index(key)
+    assert rc == 1 and f"{p}:{n}: {where}: " in out, out
+    assert "Traceback" not in out and "TypeError" not in out
