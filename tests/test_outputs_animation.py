@@ -341,10 +341,14 @@ def test_bvh_frames_are_on_a_uniform_time_grid(tmp_path):
         got = bvh_fk(joints, rows[k])
         np.testing.assert_allclose(got["pelvis"], poses[k].joints_m[0], atol=2e-5)
         np.testing.assert_allclose(got["head"], poses[k].joints_m[15], atol=2e-5)
-    # a filled slot lies between its neighbours: the root on the line, rotations on the arc
-    np.testing.assert_allclose(rows[32][:3], (np.array(rows[30][:3]) + rows[34][:3]) / 2, atol=1e-5)
+    # a filled slot lies between its neighbours at its own time: the root on the line,
+    # rotations on the arc, both the same way along
+    t30, t34 = poses[30].timestamp_ns, poses[34].timestamp_ns
+    w = (poses[0].timestamp_ns + 32 * ft * 1e9 - t30) / (t34 - t30)
+    assert 0.4 < w < 0.6
+    np.testing.assert_allclose(rows[32][:3], (1 - w) * np.array(rows[30][:3]) + w * np.array(rows[34][:3]), atol=1e-5)
     R30, R32, R34 = (Rotation.from_euler("ZXY", rows[i][3:6], degrees=True) for i in (30, 32, 34))
-    assert (R30.inv() * R32).magnitude() == pytest.approx((R32.inv() * R34).magnitude(), abs=1e-4)
+    assert (R30.inv() * R32).magnitude() / (R30.inv() * R34).magnitude() == pytest.approx(w, abs=0.02)
     # fps below the pose rate: one pose per slot, the others left out
     w = BvhWriter(tmp_path / "h.bvh", fps=30, settle=10)
     for k in keep:
@@ -542,6 +546,40 @@ def test_amass_frames_are_on_the_same_uniform_grid_as_bvh(tmp_path):
     np.testing.assert_allclose(z["poses"][keep], [p.pose_aa.ravel() for p in poses], atol=1e-12)
     np.testing.assert_allclose(z["trans"][12], z["trans"][11] + (z["trans"][14] - z["trans"][11]) / 3, atol=1e-12)
     np.testing.assert_allclose(np.diff(z["timestamps_ns"]), dt, atol=1)
+
+
+@pytest.mark.parametrize("fps", [30, 24, 20])
+def test_a_grid_slot_keeps_the_pose_nearest_its_time(fps):
+    """fps below the pose rate: each frame is the pose nearest its slot's time (the first
+    pose that rounded into a slot was kept before: 60 Hz poses at fps 30 gave poses 0, 1, 3,
+    6, 7, ..., frames 16.7 ms off where a pose lay exactly on the slot)."""
+    from mocapd.drivers.outputs.timegrid import grid_spacing, resample
+
+    t = np.array([round(i * 1e9 / 60) for i in range(121)], dtype=np.int64)  # 2 s of 60 Hz poses
+    dt = grid_spacing(t, fps)
+    a, b, w, filled, t_out = resample(t, dt)
+    assert not filled.any() and np.array_equal(a, b)
+    slot_t = np.arange(len(a)) * dt * 1e9
+    nearest = np.abs(t[None, :] - slot_t[:, None]).argmin(1)
+    np.testing.assert_array_equal(a, nearest)
+    assert len(a) == round(2.0 * fps) + 1
+
+
+def test_amass_keeps_each_pose_as_it_is_near_pi(tmp_path):
+    """A pose at its slot goes into the npz as it came: a root past pi (kept continuous by the
+    pipeline) must not be wrapped back into [0, pi] (a 2 pi jump in the stored vectors)."""
+    from mocapd.drivers.outputs.amass import AmassWriter
+
+    w = AmassWriter(tmp_path / "pi.npz")
+    poses = []
+    for k in range(30):
+        aa = np.zeros((24, 3))
+        aa[0] = [0.0, 2.9 + 0.017 * k, 0.0]  # a turn on the spot through pi
+        poses.append(make_pose(aa, t_ns=k * 16_666_667, frame="world"))
+        w.write(poses[-1])
+    w.close()
+    z = np.load(tmp_path / "pi.npz")
+    np.testing.assert_array_equal(z["poses"], [p.pose_aa.ravel() for p in poses])
 
 
 def test_amass_betas_are_the_sequence_median(tmp_path):

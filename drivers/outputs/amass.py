@@ -48,7 +48,7 @@ from mocapd.daemon.errors import RecordingError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import to_yup
 from mocapd.drivers.outputs.takes import take_path
-from mocapd.drivers.outputs.timegrid import grid_spacing, interpolate_rotvecs, resample_plan
+from mocapd.drivers.outputs.timegrid import grid_spacing, interpolate_rotvecs, resample
 
 log = logging.getLogger(__name__)
 
@@ -86,18 +86,20 @@ def _npz_arrays(rec: np.ndarray, fps: float | None, n_betas: int) -> dict[str, n
     T = len(rec)
     t = rec["t"].astype(np.int64)
     dt = grid_spacing(t, fps)
-    a, b, w, filled = resample_plan(t, dt)
+    a, b, w, filled, t_out = resample(t, dt)
     poses = rec["poses"].reshape(T, 24, 3)
+    out_poses = poses[a].copy()  # a pose at its slot: as it is (no round trip to a quaternion)
+    out_poses[filled] = interpolate_rotvecs(poses[a[filled]], poses[b[filled]], w[filled, None])
     wv = w[:, None]
     betas = rec["betas"].reshape(T, n_betas)
     betas = (1 - wv) * betas[a] + wv * betas[b]
     return {
-        "poses": interpolate_rotvecs(poses[a], poses[b], w[:, None]).reshape(-1, 72),
+        "poses": out_poses.reshape(-1, 72),
         "trans": (1 - wv) * rec["trans"][a] + wv * rec["trans"][b],
         "betas": np.median(betas, axis=0) if len(a) else np.zeros(n_betas),
         "betas_per_frame": betas,
         "mocap_framerate": np.float64(1.0 / dt),
-        "timestamps_ns": np.round((1 - w) * t[a] + w * t[b]).astype(np.int64),
+        "timestamps_ns": t_out,
         "scale": ((1 - w) * rec["scale"][a] + w * rec["scale"][b]).astype(np.float64),
         "tracking": np.array([s.decode("ascii", "replace") for s in rec["tracking"][a]], dtype=str),
         "filled": filled,

@@ -27,7 +27,7 @@ from mocapd.daemon.errors import RecordingError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import LEAVES, rest_offsets, to_yup
 from mocapd.drivers.outputs.takes import take_path
-from mocapd.drivers.outputs.timegrid import TimeGrid, grid_spacing, interpolate_rotvecs
+from mocapd.drivers.outputs.timegrid import GridResampler, grid_spacing, interpolate_rotvecs
 from mocapd.fitting import rotations as rot
 from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS
 
@@ -127,12 +127,11 @@ class BvhWriter:
         self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # (t_ns, pose_aa, joints) until the skeleton is set
         self._offsets: list[np.ndarray] = []
         self._frames_at = 0
-        self._grid: TimeGrid | None = None  # fixed when the file starts
-        self._last: tuple[np.ndarray, np.ndarray] | None = None  # (pose_aa, root) of the last slot written
+        self._grid: GridResampler | None = None  # fixed when the file starts
 
     def _start(self) -> None:
         off = np.median(np.array(self._offsets), axis=0)
-        self._grid = TimeGrid(grid_spacing([t for t, _, _ in self._pending], self.fps))
+        self._grid = GridResampler(grid_spacing([t for t, _, _ in self._pending], self.fps))
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self._f = open(self.path, "w+", encoding="ascii", newline="\n")  # noqa: SIM115 - kept open
@@ -148,21 +147,19 @@ class BvhWriter:
         self._pending.clear()
 
     def _emit(self, t_ns: int, aa: np.ndarray, root: np.ndarray) -> None:
-        """Write the pose at its grid slot, the slots of a gap before it interpolated."""
-        n = self._grid.place(t_ns)
-        if n == 0:
-            self.merged += 1
-            return
-        if self._last is not None:
-            aa0, r0 = self._last
-            for m in range(1, n):
-                w = m / n
-                self._f.write(motion_line(interpolate_rotvecs(aa0, aa, w), (1 - w) * r0 + w * root))
+        """Hand the pose to the grid; write the frames that became final (a slot's frame is
+        final once a pose for a later slot came: the grid keeps the nearest)."""
+        self._write_frames(self._grid.push(t_ns, (aa, np.array(root, dtype=np.float64))))
+
+    def _write_frames(self, frames) -> None:
+        for (aa0, r0), (aa1, r1), w, filled, _t in frames:
+            if filled:
+                self._f.write(motion_line(interpolate_rotvecs(aa0, aa1, w), (1 - w) * r0 + w * r1))
                 self.filled += 1
-                self.frames += 1
-        self._f.write(motion_line(aa, root))
-        self.frames += 1
-        self._last = (aa, np.array(root, dtype=np.float64))
+            else:
+                self._f.write(motion_line(aa1, r1))
+            self.frames += 1
+        self.merged = self._grid.merged
 
     def write(self, pose) -> bool:
         if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
@@ -179,9 +176,13 @@ class BvhWriter:
             self._emit(t, aa, J[0])
         return True
 
-    def flush(self) -> None:
+    def flush(self, last: bool = True) -> None:
+        """What came on disk (``last``: the latest pose's frame too, which the grid otherwise
+        holds until a pose for a later slot comes; the periodic flush leaves it)."""
         if self._f is None:
             return  # still settling: nothing on disk yet (close() writes what there is)
+        if last:
+            self._write_frames(self._grid.finish())
         end = self._f.tell()
         self._f.seek(self._frames_at)
         self._f.write(f"{self.frames:0{_FRAMES_W}d}")
@@ -217,7 +218,7 @@ class BvhSink(EventSink):
         self.writer.write(pose)
         self._since_flush += 1
         if self._since_flush >= 60:
-            self.writer.flush()
+            self.writer.flush(last=False)
             self._since_flush = 0
 
     def _idle(self) -> None:

@@ -2,10 +2,11 @@
 Time``, AMASS's ``mocap_framerate``) while poses are not: a live pipeline drops the frames
 it cannot fit in time.
 
-Each pose goes to the grid slot nearest its timestamp. The slots a gap skipped are filled
-by interpolating between the poses around it; a pose that falls in a slot already written
-is left out (a pose rate above the grid's); a silence longer than :data:`MAX_FILL_S` is not
-filled: the grid restarts at the next pose.
+Each slot of the grid holds the pose nearest its time (the other poses of a slot are left
+out: a pose rate above the grid's); the slots between two poses (a gap) are filled by
+interpolating between those poses at the slots' own times; a silence longer than
+:data:`MAX_FILL_S` is not filled: the grid restarts at the next pose. :class:`GridResampler`
+does it as the poses come (BVH), :func:`resample` for a whole take (AMASS).
 """
 
 from __future__ import annotations
@@ -36,54 +37,85 @@ def grid_spacing(t_ns: Sequence[int], fps: float | None = None) -> float:
     return (t[-1] - t[0]) / n if n >= 1 else float(np.median(d))
 
 
-class TimeGrid:
-    """Slots for timestamps that come in order: :meth:`place` says how far each advances."""
+class GridResampler:
+    """Poses in, uniform frames out, as the poses come (a file writer streams them).
+
+    ``push(t_ns, item)`` -> the frames that became final, each ``(a, b, w, filled, t_ns)``:
+    ``w`` of the way from item ``a`` to item ``b`` at time ``t_ns`` (``a is b``, ``w = 0``
+    for a pose at its slot). A slot keeps the pose nearest its time (so a frame is final
+    only once a pose for a later slot came: one pose of delay); the slots between two
+    poses are filled at their own times. :meth:`finish` gives the last frame.
+    ``merged`` counts the poses left out (a slot had a nearer one)."""
 
     def __init__(self, dt_s: float) -> None:
         self.dt = float(dt_s)
+        self.merged = 0
         self._t0: int | None = None  # the grid's origin (ns)
-        self.slot = -1  # the last slot placed
+        self._slot = -1  # the slot of the candidate
+        self._cand: tuple[int, object] | None = None  # (t_ns, item): nearest so far to its slot
+        self._last: tuple[int, object, int] | None = None  # (t_ns, item, slot) of the last frame out
 
-    def place(self, t_ns: int) -> int:
-        """How many slots the pose at ``t_ns`` advances the grid: 1 = the next one, k > 1 =
-        it lands k - 1 slots after it (those are to be filled), 0 = in the slot already
-        placed (leave it out)."""
+    def _slot_ns(self, k: int) -> float:
+        return self._t0 + k * self.dt * 1e9
+
+    def push(self, t_ns: int, item) -> list:
         t_ns = int(t_ns)
         if self._t0 is None:
-            self._t0, self.slot = t_ns, 0
-            return 1
-        k = round((t_ns - self._t0) * 1e-9 / self.dt)
-        if k <= self.slot:
-            return 0
-        if (k - self.slot - 1) * self.dt > MAX_FILL_S:  # a long silence: not filled
-            k = self.slot + 1
+            self._t0, self._slot, self._cand = t_ns, 0, (t_ns, item)
+            return []
+        k = int(np.floor((t_ns - self._t0) * 1e-9 / self.dt + 0.5))
+        if k <= self._slot:
+            c = self._cand
+            if k == self._slot and c is not None and abs(t_ns - self._slot_ns(k)) < abs(c[0] - self._slot_ns(k)):
+                self._cand = (t_ns, item)
+            self.merged += 1
+            return []
+        out = self._emit() if self._cand is not None else []
+        if (k - self._slot - 1) * self.dt > MAX_FILL_S:  # a long silence: not filled
+            k = self._slot + 1
             self._t0 = t_ns - round(k * self.dt * 1e9)
-        n, self.slot = k - self.slot, k
-        return n
+            self._last = None
+        self._slot, self._cand = k, (t_ns, item)
+        return out
+
+    def finish(self) -> list:
+        """The frame of the last slot now (at the end of a take, or when no pose has come for
+        a while: a later pose for that slot is then left out)."""
+        return self._emit() if self._cand is not None else []
+
+    def _emit(self) -> list:
+        t, item = self._cand
+        out = []
+        if self._last is not None:
+            t0, item0, s0 = self._last
+            for s in range(s0 + 1, self._slot):
+                ts = self._slot_ns(s)
+                w = min(max((ts - t0) / (t - t0), 0.0), 1.0) if t > t0 else 0.5
+                out.append((item0, item, w, True, int(round(ts))))
+        out.append((item, item, 0.0, False, t))
+        self._last, self._cand = (t, item, self._slot), None
+        return out
 
 
 def interpolate_rotvecs(a: np.ndarray, b: np.ndarray, w) -> np.ndarray:
     """Axis-angle rotations (..., 3) ``w`` of the way from ``a`` to ``b`` (quaternion nlerp
-    along the shorter arc; ``w`` broadcasts against the leading axes)."""
+    along the shorter arc; ``w`` broadcasts against the leading axes), each in the form
+    nearest ``a``'s (continuous with the frame before it)."""
     q = rot.quat_nlerp(rot.rotvec_to_quat(a), rot.rotvec_to_quat(b), np.asarray(w, dtype=np.float64)[..., None])
-    return rot.quat_to_rotvec(q)
+    return rot.rotvec_nearest(rot.quat_to_rotvec(q), a)
 
 
-def resample_plan(t_ns: Sequence[int], dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The uniform frames for poses at ``t_ns`` (in order): ``(a, b, w, filled)``, one entry
-    per output frame: it is ``w`` of the way from pose ``a`` to pose ``b`` (``a == b``,
-    ``w = 0`` for a pose at its own slot), ``filled`` where it was interpolated. Poses left
-    out (a slot already taken) appear in no frame."""
-    g = TimeGrid(dt_s)
-    a, b, w, filled = [], [], [], []
-    last = -1
+def resample(t_ns: Sequence[int], dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:class:`GridResampler` over poses at ``t_ns`` (in order) -> ``(a, b, w, filled,
+    t_out)`` arrays, one entry per output frame, ``a``/``b`` indices into ``t_ns``."""
+    g = GridResampler(dt_s)
+    frames = []
     for i, t in enumerate(t_ns):
-        n = g.place(t)
-        if n == 0:
-            continue
-        for m in range(1, n):
-            a.append(last), b.append(i), w.append(m / n), filled.append(True)
-        a.append(i), b.append(i), w.append(0.0), filled.append(False)
-        last = i
+        frames += g.push(t, i)
+    frames += g.finish()
+    if not frames:
+        e = np.zeros(0, dtype=np.int64)
+        return e, e, np.zeros(0), np.zeros(0, dtype=bool), e
+    a, b, w, filled, t_out = zip(*frames, strict=True)
     return (np.array(a, dtype=np.int64), np.array(b, dtype=np.int64), np.array(w, dtype=np.float64),
-            np.array(filled, dtype=bool))  # fmt: skip
+            np.array(filled, dtype=bool), np.array(t_out, dtype=np.int64))  # fmt: skip
