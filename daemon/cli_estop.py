@@ -1,7 +1,9 @@
 """``mocapd estop``: latch (or ``--clear``) the emergency stop of the running daemon.
 
 Talks to the daemon's control socket (see :mod:`mocapd.daemon.control`).
-Exit status 0 when the daemon answered, 1 when none is running or it refused.
+Exit status 0 when the daemon answered and did what was asked; 1 when none is running, it
+refused the request, or it refused a ``--clear`` (an e-stop input still active: the e-stop stays
+latched, the reason on stderr).
 The same latch is tripped by ``kill -USR1 <pid>``.
 """
 
@@ -38,4 +40,9 @@ def main(args) -> int:
         state = "LATCHED" if reply["estop"] else "clear"
         why = f" ({reply['reason']})" if reply.get("reason") else ""
         print(f"e-stop {state}{why}; {len(reply.get('sinks', {}))} sink(s)")
+    # a clear the daemon did not take (an e-stop input still active): answered, but refused
+    if args.clear and (reply.get("cleared") is False or reply.get("estop")):
+        print(f"mocapd estop: clear refused: {reply.get('reason') or 'the e-stop is still latched'}",
+              file=sys.stderr)
+        return 1
     return 0

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mocapd.daemon.cli import main as cli_main
 from mocapd.daemon.config import OutputConfig
 from mocapd.daemon.control import install_estop_signal, send_command, start_control
 from mocapd.daemon.errors import DeviceNotAvailable
@@ -172,7 +173,7 @@ def wire(sink) -> bytes:
     return ser.read(ser.in_waiting) if ser is not None else b""
 
 
-def test_a_clear_does_not_take_while_an_estop_input_is_active(tmp_path):
+def test_a_clear_does_not_take_while_an_estop_input_is_active(tmp_path, capsys):
     """`mocapd estop --clear` with the e-stop input still active cleared the latch: Set Speed and
     targets went out for up to 5 ticks until the (50 ms) input poll tripped it again. The clear
     is refused, the reply says the e-stop is still latched and why, and nothing reaches the device."""
@@ -196,6 +197,10 @@ def test_a_clear_does_not_take_while_an_estop_input_is_active(tmp_path):
         assert r["ok"] and r["estop"] is True and r["cleared"] is False
         assert str(tmp_path / "ESTOP") in r["reason"] and "still active" in r["reason"]
         assert fan.estopped and fan.clear_estop() is False
+        # the verb says so: exit status 1 (it exited 0), the reason on stderr
+        assert cli_main(["estop", "--socket", str(tmp_path / "c.sock"), "--clear"]) == 1
+        err = capsys.readouterr().err
+        assert "clear refused" in err and str(tmp_path / "ESTOP") in err and fan.estopped
         for _ in range(10):  # no sink leaves its e-stop: not even the one without an input
             for k in fan.sinks:
                 k.submit(make_pose(np.zeros((24, 3))))
@@ -204,6 +209,8 @@ def test_a_clear_does_not_take_while_an_estop_input_is_active(tmp_path):
             assert wire(s) == b"" and wire(other) == b""
         # the input released: the clear takes, Set Speed (enable) then targets go out again
         (tmp_path / "ESTOP").unlink()
+        assert cli_main(["estop", "--socket", str(tmp_path / "c.sock"), "--clear"]) == 0
+        assert "refused" not in capsys.readouterr().err and not fan.estopped
         r = send_command("clear", tmp_path / "c.sock")
         assert r["estop"] is False and r["cleared"] is True and r["reason"] == ""
         s.submit(make_pose(np.zeros((24, 3))))
