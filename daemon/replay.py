@@ -51,7 +51,8 @@ def add_arguments(p) -> None:
     p.add_argument("--config", "-c", metavar="FILE", default=None,
                    help="config for model, fitting, filter and outputs (its [[cameras]] are replaced by INPUT)")
     p.add_argument("--calib", metavar="FILE", default=None,
-                   help="calibration (anipose/Pose2Sim TOML or .qca.txt); default: the MCAP's, else none")
+                   help="calibration (anipose/Pose2Sim TOML or .qca.txt); default: the MCAP's, else the "
+                        "config's [rig] calibration, else none")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--fast", dest="realtime", action="store_false",
                    help="every frame, as fast as possible, deterministic (default)")
@@ -456,6 +457,11 @@ def main(args) -> int:
         calib = load_calibration_any(args.calib)
     elif cfg.cameras[0].kind == "mcap":
         calib = mcap_calibration(Path(cfg.cameras[0].path)) or None
+    if calib is None and base is not None and base.rig.calibration:
+        # the config's rig (its [[cameras]] are replaced by INPUT, its calibration is not)
+        path = base.resolve_path(base.rig.calibration)
+        log.info("replay: calibration from the config's [rig] calibration: %s", path)
+        calib = load_calibration_any(path)
     from mocapd.daemon.preview import serve_for_cli
 
     with serve_for_cli(cfg.preview, enabled=args.preview) as preview:

@@ -438,3 +438,38 @@ def _pose_for_rows():
     from mocapd.fitting.types import BodyPose
 
     return BodyPose(0, np.zeros((24, 3)), np.zeros(10), np.zeros(3), 1.0, np.zeros((24, 3)), np.zeros((26, 3)))
+
+
+def test_replay_takes_the_configs_rig_calibration_when_none_is_given(tmp_path, monkeypatch):
+    """`mocapd replay -c CONFIG` with no --calib: the config's [rig] calibration is the rig's
+    (its [[cameras]] are replaced by the inputs, its calibration was dropped silently and the
+    replay ran single view in a camera frame); --calib still wins."""
+    import mocapd.daemon.replay as rp
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.cli import main
+
+    vids = [tmp_path / "cam01.mp4", tmp_path / "cam02.mp4"]
+    for v in vids:
+        v.write_bytes(b"")
+    cams = calibration_for(["cam01", "cam02"])
+    save_calibration(cams, tmp_path / "rig.toml")
+    other = {k: c.with_intrinsics(size_wh=(c.size_wh[0] + 2, c.size_wh[1])) for k, c in cams.items()}
+    save_calibration(other, tmp_path / "other.toml")
+    (tmp_path / "mocapd.toml").write_text('[rig]\ncalibration = "rig.toml"\n')
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake_run(cfg, calibration=None, **kw):
+        seen.append(calibration)
+        raise Stop
+
+    monkeypatch.setattr(rp, "run_replay", fake_run)
+    base = ["replay", *map(str, vids), "-c", str(tmp_path / "mocapd.toml"), "--out-poses", str(tmp_path / "p.npz")]
+    for extra, want in (([], cams), (["--calib", str(tmp_path / "other.toml")], other)):
+        with pytest.raises(Stop):
+            main(base + extra)
+        got = seen[-1]
+        assert got is not None and sorted(got) == ["cam01", "cam02"]
+        assert got["cam01"].size_wh == want["cam01"].size_wh
