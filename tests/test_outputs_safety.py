@@ -250,3 +250,29 @@ def test_the_ramp_after_an_estop_clear_waits_for_a_target_too():
         s.update(goal, "tracking", t0 + 0.01 * k)
         out = s.step(t0 + 0.01 * k)
         assert np.allclose(out, before + 0.01 * k * (goal - before), atol=1e-6), k
+
+
+@pytest.mark.parametrize("gap", [(0.5, 1.0), (0.2, 0.55), (1.2, 1.7)])
+def test_a_hold_inside_the_start_up_ramp_pauses_it(gap):
+    """Poses stop during the ramp (watchdog -> hold) and come back within hold_s: the ramp's
+    clock ran on through the hold, so the blend point had moved on and the output went there
+    at full slew (a 50 us step where the ramp rate is 2.5 us a tick). The ramp pauses while
+    holding and goes on from the held output over the time it had left."""
+    neutral, target, ramp_s, tick = 1500.0, 2000.0, 2.0, 0.01
+    s = SafetyLayer([neutral], [1000.0], [2000.0], [5000.0], hold_s=0.5, watchdog_s=0.3, ramp_s=ramp_s,
+                    max_dt=0.05)
+    s.reset(0.0)
+    outs, states = [], []
+    for k in range(400):
+        t = k * tick
+        if not gap[0] - 1e-9 <= t < gap[1] - 1e-9:
+            s.update([target], "tracking", t)
+        outs.append((t, float(s.step(t)[0])))
+        states.append(s.state)
+    assert "hold" in states and "neutral" not in states
+    steps = [b[1] - a[1] for a, b in zip(outs[:-1], outs[1:], strict=True)]
+    assert max(steps) <= (target - neutral) / ramp_s * tick + 1e-6  # the ramp's rate, never the slew limit
+    assert min(steps) >= -1e-9  # and never back
+    held = sum(1 for st_ in states if st_ == "hold")
+    done = next(t for t, v in outs if v >= target - 1e-9)
+    assert done == pytest.approx(ramp_s + held * tick, abs=0.021)  # the ramp took ramp_s of motion

@@ -20,7 +20,9 @@ bounds the schema enforces). What it guarantees, per channel and per tick:
   pulses). After a clear, output resumes from the last command sent, ramped;
 - **start-up ramp**: output starts at neutral and blends to the target over
   ``ramp_s`` from the first fresh target (also after a reconnect, since the
-  device may have rebooted, and after an e-stop clear).
+  device may have rebooted, and after an e-stop clear). A hold inside a ramp
+  pauses it: with fresh targets back, the rest of the ramp runs from the held
+  output over the time the ramp had left.
 
 :func:`check_wire` is the last guard right before encoding: it raises
 :class:`~mocapd.daemon.errors.SafetyError` on anything outside the limits.
@@ -133,6 +135,9 @@ class SafetyLayer:
         self._ramp_t0 = t
         self._ramp_from = self.output.copy()
         self._ramp_waiting = True  # the ramp's clock starts with the first fresh target
+        self._ramp_len = self.ramp_s  # the blend's duration from _ramp_t0 (less after a pause)
+        self._ramp_left: float | None = None  # a ramp paused by a hold: the seconds it had left
+        self._ramp_a = 0.0
         self._target: np.ndarray | None = None
         self._t_target = -np.inf
         self._target_lost = True
@@ -186,13 +191,28 @@ class SafetyLayer:
                 self._ramp_waiting = False
                 self._ramp_t0 = t
                 self._ramp_from = self.output.copy()
+                self._ramp_len = self.ramp_s
+                self._ramp_a = 0.0
+            elif self._ramp_left is not None:
+                # back from a hold inside the ramp: the ramp goes on from where the output was
+                # held, over the time it had left. Its clock ran on through the hold before, so
+                # the blend point had moved on and the output went there at full slew
+                self._ramp_t0 = t
+                self._ramp_from = self.output.copy()
+                self._ramp_len = self._ramp_left
+                self._ramp_left = None
+                self._ramp_a = 0.0
             self._loss_start = None
             goal = self._target
-            in_ramp = self._ramp_t0 is not None and t - self._ramp_t0 < self.ramp_s
+            in_ramp = self._ramp_t0 is not None and t - self._ramp_t0 < self._ramp_len
             self.state = "ramp" if in_ramp else "tracking"
         else:
             if self._loss_start is None:
                 self._loss_start = t
+            if self.state == "ramp" and not self._ramp_waiting and self._ramp_left is None:
+                # a hold inside the ramp pauses it (the output is frozen): what is left of the
+                # ramp runs when fresh targets come back
+                self._ramp_left = (1.0 - self._ramp_a) * self._ramp_len
             if t - self._loss_start < self.hold_s:
                 goal = self.output
                 self.state = "hold"
@@ -202,7 +222,8 @@ class SafetyLayer:
                 self.state = "neutral"
 
         if self._ramp_t0 is not None and self.state in ("ramp", "tracking"):
-            a = (t - self._ramp_t0) / self.ramp_s
+            a = (t - self._ramp_t0) / self._ramp_len if self._ramp_len > 0 else 1.0
+            self._ramp_a = min(max(a, 0.0), 1.0)  # how far the blend got (a hold pauses it there)
             if a < 1.0:
                 goal = self._ramp_from + max(a, 0.0) * (goal - self._ramp_from)
         goal = np.clip(goal, self.lo, self.hi)
@@ -218,6 +239,9 @@ class SafetyLayer:
         self._ramp_t0 = t
         self._ramp_from = self.output.copy()
         self._ramp_waiting = True
+        self._ramp_len = self.ramp_s
+        self._ramp_left = None
+        self._ramp_a = 0.0
         self.state = "ramp"
 
     def at_neutral(self, tol: float = 1e-9) -> bool:
