@@ -555,12 +555,32 @@ class Kama:
         w = self._kab_mask[rows] * c[idx]
         R, rank = kabsch(Xbar[idx], X[idx], w)
         ok = rank >= 2
+        full = ok.copy()
+        joints = [int(self._kab_joints[r]) for r in rows]
+        row_of = {j: n for n, j in enumerate(joints)}
+        thorax = SPLIT[-1]
         for r in np.nonzero(~ok)[0]:
             pts = idx[r][w[r] > 0]
             if pts.size >= 2:  # one vector: first → farthest confident point
                 dist = ((X[pts[1:]] - X[pts[0]]) ** 2).sum(-1)
                 a, b = pts[0], pts[1:][np.argmax(dist)]
-                R[r] = swing_between((Xbar[b] - Xbar[a])[None], (X[b] - X[a])[None])[0][0]
+                va, vb = Xbar[b] - Xbar[a], X[b] - X[a]
+                # about it: the chain root above (pelvis / thorax; for each other the other),
+                # when its own Kabsch is full (see _kama_kernel)
+                j = joints[r]
+                if j == 0:
+                    ref = thorax
+                elif j == thorax:
+                    ref = 0
+                else:
+                    ref = int(self.parents[j])
+                    while ref > 0 and ref != thorax:
+                        ref = int(self.parents[ref])
+                rr = row_of.get(ref)
+                if rr is not None and full[rr]:
+                    R[r] = swing_between((R[rr] @ va)[None], vb[None])[0][0] @ R[rr]
+                else:
+                    R[r] = swing_between(va[None], vb[None])[0][0]
                 ok[r] = True
         return R, ok
 
@@ -939,10 +959,11 @@ def _kama_kernel(x, conf, min_conf, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, f
     parents, order, j_idx, kp_idx, cpair, p_pose, dO, dq = fk
     # work arrays, allocated once per call (per-step temporaries were most of the kernel's
     # cost): 3x3 ones (the Kabsch's four, then one per name) and 3-vectors
-    W = np.empty((10, 3, 3))
+    W = np.empty((11, 3, 3))
     KW = W[0:4]
-    M, Ls, L, E, Lt, T = W[4:]
-    ba, bb, bv, mu, mub, e, rel, d_obs, d_rest, t_loc, d2, r2, mu_m, mu_o = np.empty((14, 3))
+    M, Ls, L, E, Lt, T = W[4:10]
+    Sw = W[10]
+    ba, bb, bv, mu, mub, e, rel, d_obs, d_rest, t_loc, d2, r2, mu_m, mu_o, ba2 = np.empty((15, 3))
     nk = kab_joint.shape[0]
     Rk = np.empty((nk, 3, 3))
     okk = np.zeros(nk, dtype=np.bool_)
@@ -957,7 +978,25 @@ def _kama_kernel(x, conf, min_conf, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, f
             _cp1(a_[i], Xbar[kk])
             _cp1(b_[i], X[kk])
         okk[r] = _kabsch3_into(a_, b_, w_, Rk[r], KW) >= 2
-        if not okk[r]:  # one vector: first -> farthest confident point
+    # Rows with fewer than two independent directions (two points, or all on a line): one
+    # vector, first -> farthest confident point. The rotation about it is not observed: it
+    # is taken from the chain root above the joint (the pelvis for the ankles, the thorax for
+    # the head; pelvis and thorax for each other) when that root's own Kabsch is full:
+    # R = swing(R_ref a -> b) R_ref, which turns with the body. (A swing from the rest pose in
+    # the keypoints' own axes depended on those axes: two calibrations of one rig, z up and
+    # y up, gave feet 1-7 cm and 1-4 rad apart.) Without one, the swing from the rest pose.
+    full = okk.copy()
+    r_pel = -1
+    r_tho = -1
+    for r in range(nk):
+        if kab_joint[r] == 0:
+            r_pel = r
+        elif kab_joint[r] == split[split.shape[0] - 1]:
+            r_tho = r
+    for r in range(nk):
+        if not okk[r]:
+            for i in range(P):
+                w_[i] = kab_w[r, i] * c[kab_idx[r, i]]
             first = -1
             best = -1
             bd = -1.0
@@ -976,7 +1015,27 @@ def _kama_kernel(x, conf, min_conf, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, f
                 for cc in range(3):
                     ba[cc] = Xbar[best, cc] - Xbar[first, cc]
                     bb[cc] = X[best, cc] - X[first, cc]
-                _swing_into(ba, bb, Rk[r], bv)
+                jr = kab_joint[r]
+                if jr == 0:
+                    rr = r_tho
+                elif r == r_tho:
+                    rr = r_pel
+                else:  # the first of pelvis / thorax up the chain
+                    tj = split[split.shape[0] - 1]
+                    pj = parents[jr]
+                    while pj > 0 and pj != tj:
+                        pj = parents[pj]
+                    rr = r_pel if pj == 0 else r_tho
+                if rr >= 0 and full[rr]:
+                    for cc in range(3):
+                        ba2[cc] = Rk[rr, cc, 0] * ba[0] + Rk[rr, cc, 1] * ba[1] + Rk[rr, cc, 2] * ba[2]
+                    _swing_into(ba2, bb, Sw, bv)
+                    for r1 in range(3):
+                        for c1 in range(3):
+                            Rk[r, r1, c1] = (Sw[r1, 0] * Rk[rr, 0, c1] + Sw[r1, 1] * Rk[rr, 1, c1]
+                                             + Sw[r1, 2] * Rk[rr, 2, c1])  # fmt: skip
+                else:
+                    _swing_into(ba, bb, Rk[r], bv)
                 okk[r] = True
     # FILL: missing keypoints of a rigid set predicted from its Kabsch fit
     Xf = X.copy()

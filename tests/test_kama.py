@@ -220,3 +220,31 @@ def test_round_trip_on_the_open_body(twist):
             jt = body.joints(th, None, trans)[0]
             jf = body.joints(s.theta, s.betas, s.trans, s.scale)[0]
             assert np.linalg.norm(jt - jf, axis=1).mean() < 0.006  # all 24 joints
+
+
+def test_kama_with_degenerate_rigid_sets_turns_with_the_world(toy):
+    """A foot (or head, pelvis, thorax) set with only two points left gives one direction,
+    not a rotation: the turn about it comes from the chain root above (pelvis for the feet,
+    thorax for the head, each other for those two), so the same keypoints in turned axes
+    (two calibrations of one rig) give the same body, turned; the fused kernel and the
+    reference agree. (The swing from the rest pose in the keypoints' own axes gave feet
+    1-7 cm and up to 4 rad apart.)"""
+    k = Kama(toy)
+    rng = np.random.default_rng(4)
+    sets = {"l_foot": [H["l_heel"], H["l_small_toe"]], "r_foot": [H["r_ankle"], H["r_small_toe"]],
+            "head": [H["l_eye"], H["r_eye"], H["l_ear"], H["r_ear"]], "pelvis": [H["hip"], H["l_hip"]],
+            "thorax": [H["neck"], H["l_shoulder"]]}  # fmt: skip
+    for name, drop in sets.items():
+        for _ in range(5):
+            th = _pose(rng, twist=True)
+            X = toy.keypoints(th.reshape(1, 72))[0] + rng.normal(scale=0.01, size=(26, 3))
+            c = np.ones(26)
+            c[drop] = 0.0
+            Q = rotvec_to_rotmat(rng.normal(size=3))
+            a, b = k(X, c), k(X @ Q.T, c)
+            ja = toy.joints(a.pose_aa.reshape(1, 72), None, a.trans[None], a.scale)[0]
+            jb = toy.joints(b.pose_aa.reshape(1, 72), None, b.trans[None], b.scale)[0]
+            np.testing.assert_allclose(jb, ja @ Q.T, atol=1e-9, err_msg=name)
+            np.testing.assert_allclose(b.pose_aa[1:], a.pose_aa[1:], atol=1e-7, err_msg=name)
+            r = k.call_reference(X, c)
+            np.testing.assert_allclose(a.pose_aa, r.pose_aa, atol=1e-9, err_msg=name)
