@@ -10,15 +10,21 @@ set flags (and wake the main loop through ``signal.set_wakeup_fd``):
 - SIGHUP: reload the config if it validates (``RELOADING=1``, the pipeline is
   rebuilt, ``READY=1`` again after its first frame); otherwise log every
   problem and keep running with the old one.
-- SIGUSR1: emergency stop (latched) of every sink.
+- SIGUSR1: emergency stop (latched) of every sink. A latched e-stop carries over
+  a reload: the new sinks' latch is tripped before they start (safe-off only).
+
+The service follows the sinks' latch whatever tripped it (an ``estop_input`` too):
+``estop_latched``, the preview page and ``STATUS=``.
 
 sd_notify: ``READY=1`` only once a camera delivered a first good frame,
-``STATUS=`` every ``daemon.status_interval_s``, ``WATCHDOG=1`` every half
+``STATUS=`` every ``daemon.status_interval_s`` and at once when the e-stop latches
+or clears (``E-STOP LATCHED (<reason>)`` while it holds), ``WATCHDOG=1`` every half
 ``WATCHDOG_USEC`` but only while frames arrive, ``STOPPING=1`` on shutdown.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import select
@@ -33,12 +39,15 @@ from pathlib import Path
 from mocapd.daemon.config import Config, load_config
 from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.daemon.notify import Notifier
-from mocapd.daemon.pipeline import Components, Pipeline
+from mocapd.daemon.pipeline import Components, Pipeline, default_components
 
 log = logging.getLogger("mocapd.service")
 
 HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGUSR1)
 LOG_STATUS_EVERY_S = 60.0
+#: how often the main loop looks at the sinks' latch (an e-stop input trips it on a sink's
+#: thread): the preview page and STATUS= follow within this
+ESTOP_POLL_S = 0.1
 
 _PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
 
@@ -91,8 +100,7 @@ class _PipelineProxy:
 
     @property
     def estopped(self) -> bool:
-        p = self.svc.pipeline
-        return bool(p is not None and p.estopped)
+        return self.svc.estop_latched
 
     def estop(self, latched: bool = True) -> None:
         if latched:
@@ -126,7 +134,9 @@ class Service:
         self.force_exit = False
         self.reload_requested = False
         self.estop_requested = False
-        self.estop_latched = False
+        self._estop_carry = False  # latched by this service (SIGUSR1, socket, page) or over a reload
+        self._estop_carry_reason = ""
+        self._estop_shown = False  # what the preview page and STATUS= were last told
         self.ready_sent = False
         self.reloads = 0
         self.reload_failures = 0
@@ -190,13 +200,68 @@ class Service:
                 ok = self.shutdown()
         return 0 if ok else 1
 
+    @property
+    def estop_latched(self) -> bool:
+        """Whether the e-stop is latched, whatever tripped it: this service (SIGUSR1, the control
+        socket, the page, carried over a reload) or a sink itself (an ``estop_input``)."""
+        if self._estop_carry:
+            return True
+        p = self.pipeline
+        return bool(p is not None and getattr(p, "estopped", False))
+
+    @estop_latched.setter
+    def estop_latched(self, v: bool) -> None:
+        self._estop_carry = bool(v)
+
+    def _estop_reason(self) -> str:
+        """Why the sinks' latch is tripped (their ``estop_reason``), else the carried reason."""
+        p = self.pipeline
+        try:
+            sinks = p.stats().get("sinks", {}) if p is not None else {}
+        except Exception:  # noqa: BLE001 - only for a message
+            sinks = {}
+        for st in sinks.values():
+            if isinstance(st, dict) and st.get("estop_reason"):
+                return str(st["estop_reason"])
+        return self._estop_carry_reason
+
+    def _status_line(self) -> str:
+        """STATUS= text: the pipeline's line, and the e-stop while it is latched."""
+        line = self.pipeline.status_line() if self.pipeline is not None else ""
+        if self.estop_latched:
+            why = self._estop_reason()
+            line += f", E-STOP LATCHED{f' ({why})' if why else ''}"
+        return line
+
+    def _components_for_build(self) -> Components:
+        """The components, with a fan-out that is latched before anything starts when the
+        e-stop is latched now: the new sinks' first connection then sends their safe-off, never
+        enable or a target (the latch was set after ``start()``, so every reload under a latched
+        e-stop sent Set Speed and a neutral target first)."""
+        comp = self.components or default_components()
+        make_fanout = comp.make_fanout
+
+        def latched_fanout(sinks):
+            f = make_fanout(sinks)
+            if self._estop_carry or self.estop_requested:  # a request not yet applied counts too
+                reason = self._estop_carry_reason or "estop"
+                latch = getattr(f, "latch", None)
+                if latch is not None and hasattr(latch, "trip"):
+                    latch.trip(reason)
+                else:
+                    f.estop(latched=True)
+            return f
+
+        return dataclasses.replace(comp, make_fanout=latched_fanout)
+
     def _build(self, cfg: Config) -> Pipeline:
         """A started pipeline for ``cfg``. Any failure is a MocapError (a fault the config or a
         part did not name is a bug: logged with its traceback, and named by type here), so a
         reload falls back to the running config instead of ending the daemon; what had started
-        is stopped by :meth:`Pipeline.start` itself."""
+        is stopped by :meth:`Pipeline.start` itself. A latched e-stop is in the sinks' latch
+        before they start (see :meth:`_components_for_build`)."""
         try:
-            p = Pipeline(cfg, self.components)
+            p = Pipeline(cfg, self._components_for_build())
             if self.preview is not None:
                 p.add_view_listener(self.preview.publish_view)
                 p.add_pose_listener(self.preview.publish_pose)
@@ -206,8 +271,11 @@ class Service:
         except Exception as e:
             log.exception("building the pipeline of %s failed", cfg.source)
             raise MocapError(f"{cfg.source}: cannot start the pipeline: {type(e).__name__}: {e}") from e
-        if self.estop_latched:
-            p.estop(latched=True)
+        if self._estop_carry:
+            log.warning("e-stop still latched (%s): the new sinks start in their safe-off",
+                        self._estop_carry_reason or "estop")
+            if not p.estopped:  # a fan-out without a latch of its own (tests' fakes): flag the pipeline
+                p.estop(latched=True)
         return p
 
     def startup(self) -> None:
@@ -246,7 +314,7 @@ class Service:
         px = _PipelineProxy(self)
         try:
             self.control = start_control(px, on_estop=self.request_estop, on_clear=self.clear_estop,
-                                         status_extra=lambda: {"status": self.pipeline.status_line()})
+                                         status_extra=lambda: {"status": self._status_line()})
         except MocapError as e:  # e-stop by SIGUSR1 still works
             log.error("control socket: %s (mocapd estop will not reach this daemon)", e)
 
@@ -255,7 +323,9 @@ class Service:
         e-stop input still active) leaves it latched, on the preview page too."""
         if self.pipeline is not None and self.pipeline.clear_estop() is False:
             return
-        self.estop_latched = False
+        self._estop_carry = False
+        self._estop_carry_reason = ""
+        self._estop_shown = False
         if self.preview is not None:
             self.preview.set_estop(False)
 
@@ -286,7 +356,7 @@ class Service:
             deadlines = [next_status, now + 0.5]
             if wd:
                 deadlines.append(next_wd)
-            timeout = max(min(deadlines) - now, 0.0)
+            timeout = min(max(min(deadlines) - now, 0.0), ESTOP_POLL_S)
             if not self.ready_sent:
                 timeout = min(timeout, 0.05)  # READY=1 promptly after the first frame
             if self._wake_r is not None:
@@ -302,18 +372,22 @@ class Service:
             now = time.monotonic()
             if self.estop_requested:
                 self.estop_requested = False
-                self.estop_latched = True
+                self._estop_carry = True
                 self.pipeline.estop(latched=True)
-                if self.preview is not None:
-                    self.preview.set_estop(True)
             if self.reload_requested:
                 self.reload_requested = False
                 self.reload()
                 next_status = now
+            latched = self.estop_latched  # whatever tripped it (an estop_input: a sink's thread)
+            if latched != self._estop_shown:
+                self._estop_shown = latched
+                if self.preview is not None:
+                    self.preview.set_estop(latched)
+                next_status = now  # STATUS= says so at once
             p = self.pipeline
             if not self.ready_sent and p.first_frame:
                 self.ready_sent = True
-                self.notify.ready(p.status_line())
+                self.notify.ready(self._status_line())
                 log.info("first frame: ready")
             if wd and now >= next_wd:
                 next_wd = now + wd
@@ -322,11 +396,11 @@ class Service:
             if now >= next_status:
                 status_every = self.cfg.daemon.status_interval_s
                 next_status = now + status_every
-                self.notify.status(p.status_line())
+                self.notify.status(self._status_line())
             if now >= next_log:  # a heartbeat line in the journal
                 next_log = now + LOG_STATUS_EVERY_S
                 if p.first_frame:
-                    log.info("status: %s", p.status_line())
+                    log.info("status: %s", self._status_line())
             if self.exit_when_done and p.wait_done(0):
                 log.info("every source ended: stopping")
                 self.should_exit = True
@@ -345,8 +419,9 @@ class Service:
             if getattr(new, sec) != getattr(self.cfg, sec):
                 log.warning("[%s] changed: its endpoint keeps its address until a restart", sec)
         self.notify.reloading()
-        if self.pipeline is not None:  # a latched e-stop survives the reload
-            self.estop_latched = self.pipeline.estopped
+        if self.pipeline is not None and self.estop_latched:  # a latched e-stop survives the reload
+            self._estop_carry_reason = self._estop_reason()
+            self._estop_carry = True
         self.ready_sent = False
         self._teardown_pipeline(force=False)
         try:

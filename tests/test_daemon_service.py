@@ -496,3 +496,126 @@ queue_dir = "{tmp_path / 'queue'}"
     t.join(5)
     jobs = rq.RefineQueue(tmp_path / "queue").jobs("pending")
     assert len(jobs) == 1
+
+
+MAESTRO = """
+[[outputs]]
+kind = "maestro"
+name = "arm"
+port = "loop://"
+rate_hz = 100.0
+ramp_s = 0.2
+{extra}
+[[outputs.channels]]
+name = "pelvis_pitch"
+index = 0
+joint = "pelvis"
+angle = "euler_x"
+unit = "us"
+gain = 20000.0
+offset = 1500.0
+neutral = 1500.0
+min = 1000.0
+max = 2000.0
+max_speed = 4000.0
+"""
+
+
+def _recording_real_sinks(comp):
+    """The real sinks (a Maestro on loop://), each driver's enable / send / safe_off recorded
+    as (build number, call) in the list returned."""
+    import dataclasses
+
+    from mocapd.daemon.sinks import SinkFanout, build_sinks
+
+    calls: list[tuple[int, str]] = []
+    builds = []
+
+    def build(outputs, d):
+        sinks = build_sinks(outputs, d)
+        n = len(builds)
+        builds.append(sinks)
+        for s in sinks:
+            for name in ("enable", "send", "safe_off"):
+                real = getattr(s.driver, name)
+
+                def rec(*a, _real=real, _name=name):
+                    calls.append((n, _name))
+                    return _real(*a)
+
+                setattr(s.driver, name, rec)
+        return sinks
+
+    return dataclasses.replace(comp, build_sinks=build, make_fanout=SinkFanout), calls, builds
+
+
+def test_a_reload_under_a_latched_estop_sends_only_safe_off(tmp_path):
+    """SIGHUP under a latched e-stop: the new pipeline's sinks connected with the latch clear
+    (it was set after start()), so each reload sent enable (Maestro Set Speed) and a neutral
+    target before the safe-off. The new sinks start latched: safe-off only."""
+    comp, calls, builds = _recording_real_sinks(make_components(FakeRig(fps=100)))
+    cfg = write_cfg(tmp_path / "m.toml", extra=MAESTRO.format(extra=""))
+    svc = Service(cfg, comp, Notifier(env={}))
+    seen = {}
+
+    def script():
+        assert svc.started.wait(5)
+        assert wait_until(lambda: (0, "send") in calls, 5)
+        kill(signal.SIGUSR1)
+        assert wait_until(lambda: svc.pipeline.estopped and (0, "safe_off") in calls, 3)
+        for k in (1, 2):
+            kill(signal.SIGHUP)
+            assert wait_until(lambda k=k: svc.reloads == k and len(builds) == k + 1, 5)
+            assert wait_until(lambda k=k: builds[k][0].connected, 3)
+            time.sleep(0.2)  # 20 ticks of the new sink
+            seen[k] = (svc.pipeline.estopped, svc.estop_latched, builds[k][0].stats()["state"])
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    assert svc.run() == 0
+    t.join(5)
+    assert seen == {1: (True, True, "estop"), 2: (True, True, "estop")}
+    for k in (1, 2):
+        got = [c for n, c in calls if n == k]
+        assert got and set(got) == {"safe_off"}, (k, got)
+
+
+def test_an_estop_input_trip_reaches_the_service_its_page_and_status(tmp_path):
+    """An e-stop tripped by an ``estop_input`` file latched the sinks, but the service (and
+    so the preview page and STATUS=) still said clear: they follow the sinks' latch now,
+    whatever tripped it, and a refused clear leaves all of them latched."""
+    pytest.importorskip("mocapd.daemon.preview")
+    estop = tmp_path / "ESTOP"
+    sock = str(tmp_path / "notify.sock")
+    lis = NotifyListener(sock)
+    comp, calls, builds = _recording_real_sinks(make_components(FakeRig(fps=100)))
+    text = write_cfg(tmp_path / "m.toml", extra=MAESTRO.format(extra=f'estop_input = "{estop}"')).read_text()
+    (tmp_path / "p.toml").write_text(text.replace("[preview]\nenabled = false", "[preview]\nenabled = true\nport = 0"))
+    svc = Service(tmp_path / "p.toml", comp, Notifier(env={"NOTIFY_SOCKET": sock}))
+    seen = {}
+
+    def script():
+        assert svc.started.wait(5)
+        assert wait_until(lambda: (0, "send") in calls, 5)
+        seen["before"] = (svc.estop_latched, svc.preview.estop_latched)
+        estop.touch()
+        assert wait_until(lambda: svc.pipeline.estopped, 2)
+        seen["page"] = wait_until(lambda: svc.preview.estop_latched, 1)
+        seen["svc"] = svc.estop_latched
+        seen["status"] = wait_until(lambda: any("E-STOP LATCHED" in ln and str(estop) in ln
+                                                for ln in lis.lines()), 2)
+        svc.clear_estop()  # refused: the input is still there
+        seen["refused"] = (svc.estop_latched, svc.preview.estop_latched)
+        estop.unlink()
+        svc.clear_estop()
+        seen["cleared"] = (svc.estop_latched, svc.preview.estop_latched)
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    try:
+        assert svc.run() == 0
+    finally:
+        t.join(5)
+        lis.close()
+    assert seen == {"before": (False, False), "page": True, "svc": True, "status": True,
+                    "refused": (True, True), "cleared": (False, False)}
