@@ -582,6 +582,45 @@ def test_amass_keeps_each_pose_as_it_is_near_pi(tmp_path):
     np.testing.assert_array_equal(z["poses"], [p.pose_aa.ravel() for p in poses])
 
 
+def test_bvh_idle_flush_writes_the_held_last_frame_after_a_periodic_flush(tmp_path):
+    """60 poses: the 60th pose's periodic flush leaves its frame held (the grid waits for a
+    later pose); the idle flush must still write it, so a crash while idle keeps every pose."""
+    (s,) = build_sinks([OutputConfig(kind="bvh", path="idle.bvh", fps=60)], config_dir=tmp_path)
+    s.start()
+    try:
+        for k in range(60):
+            s.submit(make_pose(t_ns=10**9 + round(k * 1e9 / 60)))
+        def frames_on_disk():
+            try:  # (the header's count is patched at each flush)
+                return len(parse_bvh((tmp_path / "idle.bvh").read_text())[2])
+            except (OSError, ValueError):
+                return -1
+
+        assert wait_for(lambda: frames_on_disk() == 60, 5.0)
+    finally:
+        s.stop(2.0)
+
+
+def test_amass_keeps_a_camera_frame_root_continuous_through_pi(tmp_path):
+    """Turning a camera-frame pose y up gives the root's principal form: stored nearest the
+    last root (a performer turning away from a single camera flipped a to -a: 2 pi jumps)."""
+    from mocapd.drivers.outputs.amass import AmassWriter
+    from mocapd.drivers.outputs.skeleton import CAMERA_TO_YUP
+
+    w = AmassWriter(tmp_path / "cam.npz")
+    want = []
+    for k in range(30):
+        Ry = Rotation.from_rotvec([0.0, 2.9 + 0.017 * k, 0.0]).as_matrix()  # y up: turning through pi
+        aa = np.zeros((24, 3))
+        aa[0] = Rotation.from_matrix(CAMERA_TO_YUP @ Ry).as_rotvec()  # the same, in a camera frame
+        w.write(make_pose(aa, t_ns=k * 16_666_667, frame="camera:cam0"))
+        want.append(Ry)
+    w.close()
+    root = np.load(tmp_path / "cam.npz")["poses"][:, :3]
+    np.testing.assert_allclose(Rotation.from_rotvec(root).as_matrix(), want, atol=1e-9)
+    assert np.linalg.norm(np.diff(root, axis=0), axis=1).max() < 0.05
+
+
 def test_amass_betas_are_the_sequence_median(tmp_path):
     from mocapd.drivers.outputs.amass import AmassWriter
     from mocapd.fitting.types import BodyPose

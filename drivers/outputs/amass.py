@@ -49,6 +49,7 @@ from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import to_yup
 from mocapd.drivers.outputs.takes import take_path
 from mocapd.drivers.outputs.timegrid import grid_spacing, interpolate_rotvecs, resample
+from mocapd.fitting.rotations import rotvec_nearest
 
 log = logging.getLogger(__name__)
 
@@ -290,6 +291,7 @@ class AmassWriter:
         self._n_betas = 10  # (the first frame's; the record layout follows from it)
         self._dtype = _record_dtype(self._n_betas)
         self._started = False  # a frame has come: its betas fixed the layout
+        self._root: np.ndarray | None = None  # the last root axis-angle stored
         self._buf: list[tuple] = []
         self._good = 0  # journal bytes known whole
         self._flushed_at = time.monotonic()
@@ -328,6 +330,9 @@ class AmassWriter:
             self.flush_if_due()
             return False
         aa, _, tr = to_yup(pose)
+        if self._root is not None:  # turning a camera frame y up gives the principal form:
+            aa[0] = rotvec_nearest(aa[0], self._root)  # the form nearest the last, as it came
+        self._root = aa[0].copy()
         betas = np.asarray(pose.betas, dtype=np.float64).ravel()
         if not self._started:
             self._started = True

@@ -176,6 +176,11 @@ class BvhWriter:
             self._emit(t, aa, J[0])
         return True
 
+    @property
+    def holds_a_frame(self) -> bool:
+        """The latest pose's frame is held (the grid waits for a pose for a later slot)."""
+        return self._grid is not None and self._grid.holds_a_frame
+
     def flush(self, last: bool = True) -> None:
         """What came on disk (``last``: the latest pose's frame too, which the grid otherwise
         holds until a pose for a later slot comes; the periodic flush leaves it)."""
@@ -223,7 +228,7 @@ class BvhSink(EventSink):
 
     def _idle(self) -> None:
         # no pose for a while (the camera stopped, nobody in view): what came is on disk
-        if self.writer is not None and self._since_flush:
+        if self.writer is not None and (self._since_flush or self.writer.holds_a_frame):
             self.writer.flush()
             self._since_flush = 0
 

@@ -78,6 +78,11 @@ class GridResampler:
         self._slot, self._cand = k, (t_ns, item)
         return out
 
+    @property
+    def holds_a_frame(self) -> bool:
+        """A pose waits for its slot's frame to become final."""
+        return self._cand is not None
+
     def finish(self) -> list:
         """The frame of the last slot now (at the end of a take, or when no pose has come for
         a while: a later pose for that slot is then left out)."""
