@@ -330,8 +330,9 @@ class AmassWriter:
             self.flush_if_due()
             return False
         aa, _, tr = to_yup(pose)
-        if self._root is not None:  # turning a camera frame y up gives the principal form:
-            aa[0] = rotvec_nearest(aa[0], self._root)  # the form nearest the last, as it came
+        if self._root is not None and str(pose.frame).startswith("camera"):
+            # turning a camera frame y up gave the principal form: the form nearest the last
+            aa[0] = rotvec_nearest(aa[0], self._root)
         self._root = aa[0].copy()
         betas = np.asarray(pose.betas, dtype=np.float64).ravel()
         if not self._started:
