@@ -19,6 +19,8 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from mocapd.daemon.errors import ConfigError, MocapError, ModelError
+from mocapd.drivers.outputs import maestro as _maestro  # the wire's limits (leaf modules)
+from mocapd.drivers.outputs import ssc32 as _ssc32
 
 
 class Section(BaseModel):
@@ -141,10 +143,12 @@ CHANNEL_INDEX_RANGE: dict[str, tuple[int, int, str]] = {
 #: the servo pulse widths (us) a kind takes as a position, inclusive: outside them the wire
 #: means something else (Maestro target 0 and SSC-32 ``P0``: pulses off) or nothing a servo takes
 PULSE_RANGE_US: dict[str, tuple[float, float, str]] = {
-    "ssc32": (500.0, 2500.0, "the SSC-32 servo pulse range (P0 is pulses off)"),
-    "maestro": (64.0, 4095.75, "what a Maestro takes as a pulse width (target 0 is no pulses; 64 us is the "
+    "ssc32": (float(_ssc32.MIN_PULSE_US), float(_ssc32.MAX_PULSE_US),
+              "the SSC-32 servo pulse range (P0 is pulses off)"),
+    "maestro": (_maestro.MIN_QUARTER_US / 4, _maestro.MAX_QUARTER_US / 4,
+                "what a Maestro takes as a pulse width (target 0 is no pulses; 64 us is the "
                 "smallest Min its channel settings take; 14 bits of quarter-us)"),
-}
+}  # fmt: skip
 
 
 def command_range(kind: str, unit: str, counts_per_turn: int = 4096) -> tuple[float, float, str] | None:

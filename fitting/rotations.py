@@ -191,13 +191,20 @@ def rotvec_nearest(aa, ref, max_angle: float = NEAREST_MAX_ANGLE) -> np.ndarray:
     back to the principal form at 0.5 pi, where the axis is well defined, instead of growing
     to 2 pi, where a rotation near identity has an axis that noise decides."""
     aa, ref = _f64(aa), _f64(ref)
-    p = quat_to_rotvec(rotvec_to_quat(aa))  # the principal form, angle in [0, pi]
-    t = np.linalg.norm(p, axis=-1, keepdims=True)
-    a = p / np.where(t < _SMALL, 1.0, t)
-    other = a * (t - 2.0 * np.pi)
-    use = (2.0 * np.pi - t <= max_angle) & (
-        np.linalg.norm(other - ref, axis=-1, keepdims=True) < np.linalg.norm(p - ref, axis=-1, keepdims=True))
-    return np.where(use & (t >= _SMALL), other, p)
+    t = np.linalg.norm(aa, axis=-1, keepdims=True)
+    a = aa / np.where(t < _SMALL, 1.0, t)
+    tp = np.mod(t, 2.0 * np.pi)  # the same turn about a in [0, 2 pi); past pi: 2 pi - tp about -a
+    p = np.where(tp > np.pi, a * (tp - 2.0 * np.pi), a * tp)  # the principal form
+    tq = np.linalg.norm(p, axis=-1, keepdims=True)
+    other = p * ((tq - 2.0 * np.pi) / np.where(tq < _SMALL, 1.0, tq))  # 2 pi - t about the other way
+
+    def dist(v):
+        return np.linalg.norm(v - ref, axis=-1, keepdims=True)
+
+    best = np.where((2.0 * np.pi - tq <= max_angle) & (dist(other) < dist(p)) & (tq >= _SMALL), other, p)
+    # the input itself where it is one of the allowed forms and no nearer one exists (as it came)
+    keep = (t <= max_angle) & (dist(aa) <= dist(best) + 1e-9)  # (best may be aa up to rounding)
+    return np.where(keep, aa, best)
 
 
 def quat_nlerp(q0, q1, w) -> np.ndarray:

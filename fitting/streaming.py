@@ -183,7 +183,8 @@ def _rotvec_nearest(v: np.ndarray, ref) -> np.ndarray:
 class StreamingFitter:
     """One person, one call per frame; see the module docstring.
 
-    ``betas``: a known body shape (10,), fixed when ``cfg.fit_shape`` is False,
+    ``betas``: a known body shape (B,) (a longer vector only with zeros past B), fixed when
+    ``cfg.fit_shape`` is False,
     else the starting estimate (the shape then follows the refinement); ``shape_frames``:
     the shape window in tracked frames (default :data:`SHAPE_FRAMES`)."""
 

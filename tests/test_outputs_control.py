@@ -277,8 +277,8 @@ def test_a_refused_clear_through_the_daemon_says_why(tmp_path):
 
 
 def test_a_refused_clear_leaves_the_service_and_its_preview_latched():
-    """The sinks refuse a clear while an e-stop input is active: the service must not mark
-    itself (and the preview page) clear, nor the pipeline log "emergency stop cleared"."""
+    """The sinks refuse a clear while an e-stop input is active (the pipeline's clear_estop
+    returns False): the service must not mark itself (and the preview page) clear."""
     from mocapd.daemon.service import Service
 
     class Pipe:

@@ -398,3 +398,25 @@ def test_the_root_stays_continuous_and_bounded_through_full_turns(toy):
     step = np.linalg.norm(np.diff(root, axis=0), axis=1)
     assert np.linalg.norm(root, axis=1).max() <= 1.5 * np.pi + 1e-9
     assert (step > 1.0).sum() == 2 and step[step <= 1.0].max() < 0.4
+
+
+def test_the_one_rotation_helpers_match_the_batched_ones():
+    """StreamingFitter's scalar quaternion helpers (numpy's batched conversions cost 40-90 us
+    for one rotation) against mocapd.fitting.rotations, angles up to and past pi."""
+    from mocapd.fitting import rotations as rt
+    from mocapd.fitting import streaming as S
+
+    rng = np.random.default_rng(9)
+    for k in range(500):
+        a = rng.normal(size=3)
+        a *= (np.pi - rng.uniform(0, 1e-7) if k % 5 == 0 else rng.uniform(0, np.pi)) / np.linalg.norm(a)
+        b = rng.normal(scale=0.4, size=3)
+        qa = S._quat(a)
+        np.testing.assert_allclose(qa, rt.rotvec_to_quat(a), atol=1e-15)
+        np.testing.assert_allclose(S._quat_matrix(qa), rt.rotvec_to_rotmat(a), atol=1e-14)
+        ab = S._quat_rotvec(S._quat_mul(qa, S._quat(b)))
+        np.testing.assert_allclose(rt.rotvec_to_rotmat(ab), rt.rotvec_to_rotmat(a) @ rt.rotvec_to_rotmat(b), atol=1e-13)
+        np.testing.assert_allclose(np.linalg.norm(ab), min(np.linalg.norm(rt.quat_to_rotvec(
+            rt.quat_multiply(rt.rotvec_to_quat(a), rt.rotvec_to_quat(b)))), np.pi), atol=1e-12)  # fmt: skip
+        ref = -a * 1.1
+        np.testing.assert_allclose(S._rotvec_nearest(ab, ref), rt.rotvec_nearest(ab, ref), atol=1e-12)

@@ -3,10 +3,11 @@
 Keys: ``poses`` (T, 72) local axis-angle (SMPL order, radians), ``trans``
 (T, 3) metres, ``betas`` (B,) (the body model's B, 10 for the open body and SMPL; the median over the sequence: a streaming fit
 settles its shape over the first frames), ``mocap_framerate``
-(float, from ``fps`` or the median timestamp step), ``gender`` (str). Extra
-keys readers can ignore: ``betas_per_frame`` (T, B), ``timestamps_ns`` (T,), ``scale`` (T,) (mocapd's
-global scale: posed point = scale * model point + trans; 1.0 for plain
-SMPL), ``tracking`` (T,) str. Non-finite poses are skipped.
+(float: the uniform time grid's rate, :mod:`timegrid`, ``fps`` or from the timestamps),
+``gender`` (str). Extra keys readers can ignore: ``betas_per_frame`` (T, B), ``timestamps_ns``
+(T,), ``scale`` (T,) (mocapd's global scale: posed point = scale * model point + trans; 1.0 for
+plain SMPL), ``tracking`` (T,) str, ``filled`` (T,) bool (a grid slot no pose fell in,
+interpolated). Non-finite poses are skipped.
 
 An npz can only be written whole, so the take goes to a journal as it comes,
 ``<take>.npz.partial`` beside it: a one-line JSON header, then fixed-size binary records, appended and fsync'd every
@@ -330,9 +331,8 @@ class AmassWriter:
             self.flush_if_due()
             return False
         aa, _, tr = to_yup(pose)
-        if self._root is not None and str(pose.frame).startswith("camera"):
-            # turning a camera frame y up gave the principal form: the form nearest the last
-            aa[0] = rotvec_nearest(aa[0], self._root)
+        if self._root is not None:  # the form nearest the last root (turning a camera frame
+            aa[0] = rotvec_nearest(aa[0], self._root)  # y up gives the principal one)
         self._root = aa[0].copy()
         betas = np.asarray(pose.betas, dtype=np.float64).ravel()
         if not self._started:
