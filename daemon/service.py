@@ -325,7 +325,7 @@ class Service:
             return
         self._estop_carry = False
         self._estop_carry_reason = ""
-        self._estop_shown = False
+        # (_estop_shown is the main loop's: it sees the change and sends STATUS= at once)
         if self.preview is not None:
             self.preview.set_estop(False)
 
@@ -354,8 +354,8 @@ class Service:
         while not self.should_exit:
             now = time.monotonic()
             deadlines = [next_status, now + 0.5]
-            if wd:
-                deadlines.append(next_wd)
+            if wd:  # (a due ping waiting for frames is retried every 50 ms, not spun on)
+                deadlines.append(max(next_wd, now + 0.05))
             timeout = min(max(min(deadlines) - now, 0.0), ESTOP_POLL_S)
             if not self.ready_sent:
                 timeout = min(timeout, 0.05)  # READY=1 promptly after the first frame
@@ -376,8 +376,10 @@ class Service:
                 self.pipeline.estop(latched=True)
             if self.reload_requested:
                 self.reload_requested = False
-                self.reload()
-                next_status = now
+                if self.reload():
+                    next_status = now
+                else:  # its "reload refused: ..." STATUS= stays up for an interval
+                    next_status = now + self.cfg.daemon.status_interval_s
             latched = self.estop_latched  # whatever tripped it (an estop_input: a sink's thread)
             if latched != self._estop_shown:
                 self._estop_shown = latched
@@ -389,10 +391,12 @@ class Service:
                 self.ready_sent = True
                 self.notify.ready(self._status_line())
                 log.info("first frame: ready")
-            if wd and now >= next_wd:
+            if wd and now >= next_wd and p.frames_flowing(wd):
+                # (a ping that is due while no frame flows, e.g. just after a reload, is tried
+                # again at the next wake, not an interval later: the gap never exceeds the
+                # watchdog's limit while the pipeline works)
                 next_wd = now + wd
-                if p.frames_flowing(wd):
-                    self.notify.watchdog()
+                self.notify.watchdog()
             if now >= next_status:
                 status_every = self.cfg.daemon.status_interval_s
                 next_status = now + status_every

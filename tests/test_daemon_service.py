@@ -15,6 +15,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -619,3 +620,50 @@ def test_an_estop_input_trip_reaches_the_service_its_page_and_status(tmp_path):
         lis.close()
     assert seen == {"before": (False, False), "page": True, "svc": True, "status": True,
                     "refused": (True, True), "cleared": (False, False)}
+
+
+def test_status_says_a_clear_at_once_and_a_refused_reload_stays_up_and_pings_survive_reloads(tmp_path, caplog):
+    """STATUS= follows a cleared e-stop at once (the clear marked it shown itself, so systemd
+    kept "E-STOP LATCHED" until the next periodic line); a refused reload's "reload refused"
+    line is not overwritten in the same millisecond; a watchdog ping that falls due while a
+    reloaded pipeline has no frame yet is sent as soon as frames flow, not an interval later."""
+    sock = str(tmp_path / "n.sock")
+    lis = NotifyListener(sock)
+    cfg = write_cfg(tmp_path / "m.toml")
+    cfg.write_text(cfg.read_text().replace("status_interval_s = 0.1", "status_interval_s = 3.0"))
+    rig = FakeRig(fps=100)
+    svc = Service(cfg, make_components(rig, [FakeSink(queue_len=10000)]),
+                  Notifier(env={"NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "400000"}))  # a ping every 0.2 s
+    marks = {}
+
+    def script():
+        try:
+            assert svc.started.wait(5)
+            assert wait_until(lambda: lis.has("READY=1"), 5)
+            kill(signal.SIGUSR1)
+            assert wait_until(lambda: any("E-STOP LATCHED" in ln for ln in lis.lines()), 2)
+            marks["clear"] = time.monotonic()
+            svc.clear_estop()
+            assert wait_until(lambda: any(ts > marks["clear"] and m.startswith("STATUS=") and "E-STOP" not in m
+                                          for ts, m in lis.msgs), 1.0)  # fmt: skip
+            for _ in range(3):
+                kill(signal.SIGHUP)  # good reloads: the new pipeline takes a moment for its first frame
+                n = svc.reloads
+                assert wait_until(lambda n=n: svc.reloads == n + 1, 5)
+                time.sleep(0.3)
+            marks["bad"] = time.monotonic()
+            cfg.write_text(cfg.read_text() + "\n[fitting]\nitres = 3\n")
+            kill(signal.SIGHUP)
+            assert wait_until(lambda: svc.reload_failures == 1, 5)
+            time.sleep(1.0)
+        finally:  # a failed step must still stop the daemon (else the test hangs)
+            kill(signal.SIGTERM)
+
+    try:
+        _run_with(svc, script, caplog)
+    finally:
+        lis.close()
+    after_bad = [m for ts, m in lis.msgs if ts > marks["bad"] and m.startswith("STATUS=")]
+    assert after_bad and after_bad[0].startswith("STATUS=reload refused") and len(after_bad) == 1
+    pings = [ts for ts, m in lis.msgs if "WATCHDOG=1" in m and ts > marks["clear"] and ts < marks["bad"]]
+    assert len(pings) >= 4 and max(np.diff(pings)) < 0.4  # never a gap at systemd's limit
