@@ -1259,6 +1259,12 @@ class Pipeline:
         return bool(v) if isinstance(v, bool) else self._estop_flag
 
     @property
+    def estop_reason(self) -> str:
+        """Why the sinks' shared latch is tripped ("" when it is not, or has no reason)."""
+        latch = getattr(self._fanout, "latch", None)
+        return str(getattr(latch, "reason", "") or "")
+
+    @property
     def source_errors(self) -> dict[str, str]:
         """camera -> why its source gave up for good (a file source that cannot be opened
         or decoded; live devices are retried instead and never appear here)."""

@@ -214,16 +214,11 @@ class Service:
         self._estop_carry = bool(v)
 
     def _estop_reason(self) -> str:
-        """Why the sinks' latch is tripped (their ``estop_reason``), else the carried reason."""
+        """Why the sinks' latch is tripped (the fan-out's one latch), else the carried reason.
+        (It built the whole stats() and searched the sinks for it, on every STATUS= line while
+        latched.)"""
         p = self.pipeline
-        try:
-            sinks = p.stats().get("sinks", {}) if p is not None else {}
-        except Exception:  # noqa: BLE001 - only for a message
-            sinks = {}
-        for st in sinks.values():
-            if isinstance(st, dict) and st.get("estop_reason"):
-                return str(st["estop_reason"])
-        return self._estop_carry_reason
+        return (getattr(p, "estop_reason", "") if p is not None else "") or self._estop_carry_reason
 
     def _status_line(self) -> str:
         """STATUS= text: the pipeline's line, and the e-stop while it is latched."""
