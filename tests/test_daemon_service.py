@@ -581,7 +581,7 @@ def test_a_reload_under_a_latched_estop_sends_only_safe_off(tmp_path):
         assert got and set(got) == {"safe_off"}, (k, got)
 
 
-def test_an_estop_input_trip_reaches_the_service_its_page_and_status(tmp_path):
+def test_an_estop_input_trip_reaches_the_service_its_page_and_status(tmp_path, caplog):
     """An e-stop tripped by an ``estop_input`` file latched the sinks, but the service (and
     so the preview page and STATUS=) still said clear: they follow the sinks' latch now,
     whatever tripped it, and a refused clear leaves all of them latched."""
@@ -612,11 +612,9 @@ def test_an_estop_input_trip_reaches_the_service_its_page_and_status(tmp_path):
         seen["cleared"] = (svc.estop_latched, svc.preview.estop_latched)
         kill(signal.SIGTERM)
 
-    t = in_thread(script)
     try:
-        assert svc.run() == 0
+        _run_with(svc, script, caplog)
     finally:
-        t.join(5)
         lis.close()
     assert seen == {"before": (False, False), "page": True, "svc": True, "status": True,
                     "refused": (True, True), "cleared": (False, False)}
