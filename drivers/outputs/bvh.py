@@ -122,7 +122,6 @@ class BvhWriter:
         self.frames = 0  # frames in the file
         self.skipped = 0  # non-finite poses
         self.filled = 0  # slots of a gap, interpolated
-        self.merged = 0  # poses in a slot already written
         self._f = None
         self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # (t_ns, pose_aa, joints) until the skeleton is set
         self._offsets: list[np.ndarray] = []
@@ -159,7 +158,6 @@ class BvhWriter:
             else:
                 self._f.write(motion_line(aa1, r1))
             self.frames += 1
-        self.merged = self._grid.merged
 
     def write(self, pose) -> bool:
         if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
@@ -175,6 +173,11 @@ class BvhWriter:
         else:
             self._emit(t, aa, J[0])
         return True
+
+    @property
+    def merged(self) -> int:
+        """Poses left out: a slot already had a nearer one (the grid counts them)."""
+        return self._grid.merged if self._grid is not None else 0
 
     @property
     def holds_a_frame(self) -> bool:
