@@ -82,6 +82,7 @@ class ModelConfig(Section):
     detector: Literal["blazepose", "hog", "none"] = Field("blazepose", description="person detector on start and loss")
     min_presence: float = Field(0.5, ge=0, le=1, description="pose-presence score below this counts as lost")
     min_keypoint_conf: float = Field(0.3, ge=0, le=1, description="keypoints below this confidence are dropped (conf 0)")
+    max_tilt_deg: float = Field(120.0, ge=0, le=180, description="a detection whose region is tilted more than this from upright is turned by 180 degrees (the detector's head/feet confusion on a partial body, e.g. at the image edge); 180 = off, for people upside down at acquisition")
     stature_m: float = Field(1.70, gt=0.5, lt=2.5, description="assumed body height for single-view metric scale")
 
 

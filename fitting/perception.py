@@ -14,6 +14,8 @@ timings) out.
   bounding box of only the confident keypoints, which collapses;
 * the region is warped into the model input with one affine crop, and
   keypoints (and the mask) are mapped back with its inverse;
+* a detection tilted past ``max_tilt_deg`` from upright is turned by 180° (the
+  detector's head/feet confusion on a partial body at the image edge);
 * the model's presence score decides loss (``min_presence``); a region that
   would jump far from the followed person is not taken (the demo has a
   bystander in two views).
@@ -178,7 +180,7 @@ class PersonKeypointDetector:
                     self.detections += 1
                     if det is None:
                         break
-                    roi = det.roi
+                    roi = _upright(det.roi, self.cfg.max_tilt_deg)
             r, tm = self._infer(img, roi)
             for k, v in tm.items():
                 timings[k] += v
@@ -253,6 +255,25 @@ class PersonKeypointDetector:
     @property
     def region(self) -> Roi | None:
         return self.roi
+
+
+def _upright(roi: Roi, max_tilt_deg: float) -> Roi:
+    """A detected region tilted more than ``max_tilt_deg`` from upright, turned by 180°.
+
+    The detector's rotation comes from two of its keypoints (hips centre → the body's
+    circle point); on a partial body, e.g. legs entering at the image edge, it confuses head
+    and feet, and the landmark model then finds a confident person upside down in the image
+    (and keeps it so: each region follows the landmarks of the last). A mocap camera sees
+    people upright or lying (±90°), so such a detection is taken the other way up."""
+    if max_tilt_deg >= 180.0:
+        return roi
+    rot = float(np.angle(np.exp(1j * roi.rotation)))  # (-pi, pi]
+    if abs(rot) <= np.radians(max_tilt_deg):
+        return roi
+    turned = rot - np.pi if rot > 0 else rot + np.pi
+    log.debug("detection tilted %.0f deg from upright: turned to %.0f deg",
+              np.degrees(rot), np.degrees(turned))  # fmt: skip
+    return Roi(roi.cx, roi.cy, roi.size, turned)
 
 
 def default_model_path() -> Path:

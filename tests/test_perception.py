@@ -445,3 +445,18 @@ def test_unloadable_detector_model_is_a_model_error(tmp_path):
     bad.write_bytes(b"not an onnx model")
     with pytest.raises(ModelError, match="det.onnx"):
         BlazePoseDetector(bad, {})
+
+
+def test_a_detection_past_the_tilt_limit_is_turned_upright():
+    from mocapd.fitting.perception import _upright
+    from mocapd.fitting.roi import Roi
+
+    r = _upright(Roi(10.0, 20.0, 300.0, np.radians(172.0)), 120.0)
+    assert (r.cx, r.cy, r.size) == (10.0, 20.0, 300.0)
+    assert np.isclose(np.degrees(r.rotation), -8.0)
+    assert np.isclose(np.degrees(_upright(Roi(0, 0, 1, np.radians(-150.0)), 120.0).rotation), 30.0)
+    # a wrapped angle: 350 deg is 10 deg from upright, kept
+    assert _upright(Roi(0, 0, 1, np.radians(350.0)), 120.0).rotation == np.radians(350.0)
+    # lying (90 deg) is kept; 180 turns the guard off
+    assert _upright(Roi(0, 0, 1, np.radians(95.0)), 120.0).rotation == np.radians(95.0)
+    assert _upright(Roi(0, 0, 1, np.pi), 180.0).rotation == np.pi

@@ -289,3 +289,38 @@ def test_keypoints_verb_reads_an_image_folder_without_calibration(pose2sim_demo,
     assert z["timestamps_ns"].tolist() == [0, 16_666_667, 33_333_333]
     assert z["K"][0, 0] == pytest.approx(0.5 * width / np.tan(np.deg2rad(30)))
     assert tuple(z["size_wh"]) == (width, 1920)
+
+
+def test_a_person_entering_at_the_edge_is_not_taken_upside_down(pose2sim_demo):
+    """cam01's walker slid in from the right edge (800 px → 0 over the frames; the
+    bystander blacked out): on the first frames with only the legs in view the detector
+    turned its region ~172° (head and feet confused), and the landmark model then returned
+    a confident person upside down (nose below the pelvis) for ten frames, each region
+    following the last. The detection is taken the other way up now: shoulders stay above
+    the hips on every frame a person is returned, and with the guard off (max_tilt_deg
+    180) the same clip shows the fault, so the clip still exercises it."""
+
+    def run(max_tilt):
+        det = PersonKeypointDetector(
+            ModelConfig(intra_op_threads=1, warmup_runs=0, max_tilt_deg=max_tilt), with_mask=False
+        )
+        upside_down = found = 0
+        for i, img in enumerate(_frames(pose2sim_demo / "videos" / "cam01.mp4", 14)):
+            img = img.copy()
+            img[:850, :240] = 0  # the bystander
+            s = int(800 * (1 - i / 29))
+            shifted = cv2.warpAffine(img, np.float32([[1, 0, s], [0, 1, 0]]), img.shape[1::-1])
+            kp = det.process(Frame("cam01", shifted, i * 16_666_667, i))
+            if kp is None:
+                continue
+            found += 1
+            sh = [HALPE_INDEX["l_shoulder"], HALPE_INDEX["r_shoulder"]]
+            hips = [HALPE_INDEX["l_hip"], HALPE_INDEX["r_hip"]]
+            if kp.uv_px[sh, 1].mean() > kp.uv_px[hips, 1].mean():
+                upside_down += 1
+        return found, upside_down
+
+    found, upside_down = run(120.0)
+    assert found >= 6 and upside_down == 0
+    _, upside_down_off = run(180.0)
+    assert upside_down_off >= 3
