@@ -354,3 +354,20 @@ def test_video_cut_short_plays_what_decodes_and_says_where_it_stopped(tmp_path, 
     n, note = got["cut"]
     assert 5 < n < 40 and f"after {n} of 40 frames" in note and "cut.avi" in note
     assert sum("decoding stopped" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_image_folders_read_numbers_by_value(tmp_path):
+    """ffmpeg's ``frame%d.png`` (unpadded) is 1, 2, ..., 10, 11, 12: by plain name order it
+    read 1, 10, 11, 12, 2, ... (frames scrambled, the tracker jumping; audit)."""
+    from mocapd.drivers.cameras.cv2_capture import list_images
+
+    for i in (1, 2, 3, 9, 10, 11, 12):
+        (tmp_path / f"frame{i}.png").write_bytes(b"")
+    (tmp_path / "frame010.png").write_bytes(b"")  # same number: the name breaks the tie
+    names = [p.name for p in list_images(tmp_path)]
+    assert names == ["frame1.png", "frame2.png", "frame3.png", "frame9.png", "frame010.png",
+                     "frame10.png", "frame11.png", "frame12.png"]  # fmt: skip
+    # padded names keep their order; text parts still order by text
+    for name in ("a_2.png", "b_1.png"):
+        (tmp_path / name).write_bytes(b"")
+    assert [p.name for p in list_images(tmp_path)][:2] == ["a_2.png", "b_1.png"]

@@ -7,6 +7,7 @@ API directly.
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 from collections.abc import Iterator
@@ -117,15 +118,24 @@ def open_file(path: str | Path) -> Capture:
     return Capture(cap, f"video {p.name}")
 
 
-#: the image suffixes read from a folder (name order), shared by every folder reader
+#: the image suffixes read from a folder (natural name order), shared by every folder reader
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 #: the suffixes taken for video files where a path may be either
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 
 
+def _natural_key(name: str) -> tuple:
+    """Sort key: digit runs compare as numbers (``frame2`` before ``frame10``), the rest as
+    text; the whole name breaks ties (``f01`` and ``f1``)."""
+    parts = re.split(r"(\d+)", name)
+    return (tuple(int(t) if i % 2 else t for i, t in enumerate(parts)), name)
+
+
 def list_images(folder: str | Path) -> list[Path]:
-    """The image files of ``folder`` in name order (:data:`IMAGE_SUFFIXES`)."""
-    return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    """The image files of ``folder`` in natural name order (numbers by value, so ffmpeg's
+    unpadded ``frame%d.png`` reads 1, 2, …, 10; :data:`IMAGE_SUFFIXES`)."""
+    files = (p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    return sorted(files, key=lambda p: _natural_key(p.name))
 
 
 class VideoReader:

@@ -205,7 +205,7 @@ class VideoFileCamera(_TimelineSource):
 
 
 class ImageFolderCamera(_TimelineSource):
-    """A folder of images in name order, one frame per image at ``fps``."""
+    """A folder of images in natural name order (numbers by value: frame2 before frame10), one frame per image at ``fps``."""
 
     kind = "images"
     retry_open = False
