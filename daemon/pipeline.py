@@ -467,6 +467,15 @@ class _CameraWorker:
                 except Exception as e:  # a driver that raises is closed and opened again
                     self.failures += 1
                     self.up = False
+                    if getattr(self.src, "retry_open", True) is False:
+                        # a file: opening it again would play it again from its first frame,
+                        # for ever if the fault is in the file; this camera ends here instead
+                        note = f"read failed after {self.frames} frames ({type(e).__name__}: {e})"
+                        if getattr(self.src, "incomplete", False) is None:
+                            self.src.incomplete = note
+                        log.error("camera %s: %s; its file is not replayed again", self.name, note)
+                        self.ended = True
+                        break
                     if isinstance(e, DeviceError):
                         log.warning("camera %s: read failed (%s); reconnecting", self.name, e)
                     else:

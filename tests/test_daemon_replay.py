@@ -473,3 +473,43 @@ def test_replay_takes_the_configs_rig_calibration_when_none_is_given(tmp_path, m
         got = seen[-1]
         assert got is not None and sorted(got) == ["cam01", "cam02"]
         assert got["cam01"].size_wh == want["cam01"].size_wh
+
+
+def test_a_file_that_fails_mid_read_ends_its_camera_instead_of_replaying_again(tmp_path, monkeypatch):
+    """A read that raises on a file source (retry_open false) closed and reopened it, so it
+    played again from frame 0 — for ever where the fault is in the file (audit: an MCAP with
+    one undecodable frame, `mocapd replay` never ended). The camera ends there now, with
+    what it read replayed and the reason in the summary's "ended early" row."""
+    from mocapd.daemon.replay import summary_rows
+    from mocapd.drivers.cameras.mcap_replay import McapCamera
+    from mocapd.drivers.recording import McapRecorder
+
+    from mocapd.daemon.config import CameraConfig
+    from mocapd.drivers.cameras import open_camera
+
+    cfg_syn = CameraConfig(name="a", kind="synthetic", path="toy", width=96, height=72, realtime=False)
+    with open_camera(cfg_syn) as cam:
+        frames = [cam.read(1.0) for _ in range(12)]
+    path = tmp_path / "take.mcap"
+    with McapRecorder(path) as rec:
+        for f in frames:
+            rec.write_frame(f)
+    orig = McapCamera._next_image
+    opens = []
+
+    def failing(self):
+        if self._last_rec_ns is None:
+            opens.append(1)
+        img, pts, meta = orig(self)
+        if meta["recorded_seq"] == 6:
+            raise RuntimeError("disk gone")
+        return img, pts, meta
+
+    monkeypatch.setattr(McapCamera, "_next_image", failing)
+    cfg = replay_config([path], outputs=False)
+    run, err = _in_thread(lambda: run_replay(cfg, fast=True, components=_real_video_components(FakeRig())), 60)
+    assert err is None and run.frames == 6 and len(opens) == 1
+    assert run.cameras == ["a"]  # the recording's own camera name
+    note = run.extra["incomplete"]["a"]
+    assert "read failed after 6 frames" in note and "disk gone" in note
+    assert ("a ended early", note) in summary_rows(run)

@@ -363,3 +363,98 @@ def test_a_wall_clock_start_with_file_time_messages_reads_from_the_first_message
         for f in _file_time_frames(frames, t0_ns=400_000_000):
             rec.write_frame(f)
     assert read_recording(late).start_ns == 0 and _replayed_pts(late)[0] == 400_000_000
+
+
+# ------------------------------------------------------------- damaged messages, the recorded model
+def _hand_written_mcap(path, n, bad):
+    """An MCAP of n 32x32 JPEG frames on /A/image, written with the mcap library (not the
+    recorder); ``bad``: {index: "jpeg" (bytes that are not an image) | "json" (not JSON)}."""
+    import base64
+
+    import cv2
+    from mcap.writer import CompressionType, Writer
+
+    with open(path, "wb") as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD)
+        w.start(profile="", library="test")
+        sid = w.register_schema("foxglove.CompressedImage", "jsonschema",
+                                json.dumps(SCHEMAS["foxglove.CompressedImage"]).encode())  # fmt: skip
+        ch = w.register_channel("/A/image", "json", sid)
+        w.add_metadata("mocapd", {"start_monotonic_ns": "0"})
+        for i in range(n):
+            jpg = cv2.imencode(".jpg", np.full((32, 32, 3), i * 20, np.uint8))[1].tobytes()
+            t = i * 33_333_333
+            p = {"timestamp": {"sec": t // 10**9, "nsec": t % 10**9}, "frame_id": "A", "format": "jpeg",
+                 "seq": i, "data": base64.b64encode(b"garbage" if bad.get(i) == "jpeg" else jpg).decode()}  # fmt: skip
+            data = b"{not json" if bad.get(i) == "json" else json.dumps(p).encode()
+            w.add_message(ch, log_time=t, publish_time=t, data=data)
+        w.finish()
+
+
+def test_a_message_that_does_not_decode_is_skipped_and_named(tmp_path, caplog):
+    """One undecodable frame made McapCamera.read raise; the pipeline reopened the file from
+    frame 0, for ever (audit: `mocapd replay` never ended). Now the frame is skipped with a
+    warning naming file, camera and seq; the frames after it play."""
+    import logging
+
+    path = tmp_path / "bad.mcap"
+    _hand_written_mcap(path, 8, {3: "jpeg", 5: "json"})
+    with caplog.at_level(logging.WARNING, logger="mocapd.cameras"):
+        with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as cam:
+            got = []
+            while (f := cam.read(1.0)) is not None:
+                got.append(f.meta["recorded_seq"])
+            assert cam.skipped == 2
+    assert got == [0, 1, 2, 4, 6, 7]
+    msgs = [r.getMessage() for r in caplog.records if "does not decode" in r.getMessage()]
+    assert len(msgs) == 2 and "bad.mcap" in msgs[0] and "(seq 3)" in msgs[0] and "camera A" in msgs[0]
+
+
+def test_replay_keeps_the_recorded_intrinsics(tmp_path):
+    """A camera recorded without a rig calibration: its model goes to /<cam>/calibration
+    only, and replay used to take the default 70-degree field of view instead (audit: fx
+    457.7 for a recorded 687.3). It replays with the recorded model now; a rig /calibration
+    still wins over it."""
+    cfg = CameraConfig(name="a", kind="synthetic", path="toy", width=96, height=72, realtime=False,
+                       hfov_deg=50.0)  # fmt: skip
+    with open_camera(cfg) as cam:
+        frames = [cam.read(1.0) for _ in range(3)]
+    K_rec = frames[0].camera_model.K
+    path = tmp_path / "syn.mcap"
+    with McapRecorder(path) as rec:
+        for f in frames:
+            rec.write_frame(f)
+    with open_camera(CameraConfig(name="a", kind="mcap", path=str(path), realtime=False)) as cam:
+        f = cam.read(1.0)
+        assert np.allclose(f.camera_model.K, K_rec) and f.camera_model.size_wh == (96, 72)
+    fov70 = CameraModel.from_fov("a", (96, 72), 70.0)
+    assert not np.allclose(fov70.K, K_rec)  # the default would have been different
+    rig = CameraModel("a", K_rec * [[1.1], [1.1], [1]], np.zeros(5), (96, 72), np.eye(3), np.array([0.0, 0, 2]))
+    with McapRecorder(tmp_path / "rig.mcap") as rec:
+        rec.write_calibration({"a": rig})
+        for f in frames:
+            rec.write_frame(f)
+    with open_camera(CameraConfig(name="a", kind="mcap", path=str(tmp_path / "rig.mcap"), realtime=False)) as cam:
+        for _ in range(3):
+            f = cam.read(1.0)
+        assert np.allclose(f.camera_model.K, rig.K) and np.allclose(f.camera_model.t, rig.t)
+
+
+def test_a_cut_recording_says_it_ended_early(tmp_path, frames):
+    path = tmp_path / "full.mcap"
+    with McapRecorder(path, RecordingConfig(chunk_bytes=4000)) as rec:
+        for _ in range(4):
+            for f in frames:
+                rec.write_frame(f)
+    cut = tmp_path / "cut.mcap"
+    data = path.read_bytes()
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    with open_camera(CameraConfig(name="a", kind="mcap", path=str(cut), realtime=False)) as cam:
+        n = 0
+        while cam.read(1.0) is not None:
+            n += 1
+        assert 0 < n < 20 and "cut.mcap ends early" in cam.incomplete
+    with open_camera(CameraConfig(name="a", kind="mcap", path=str(path), realtime=False)) as cam:
+        while cam.read(1.0) is not None:
+            pass
+        assert cam.incomplete is None

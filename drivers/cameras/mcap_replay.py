@@ -2,7 +2,9 @@
 
 Reads the recorder's ``/<name>/image`` topic (or ``topic``) of ``path`` in file
 order, with the depth frames of ``/<name>/depth`` when they are there, and the
-camera's calibration from ``/calibration`` unless the rig gives one. Frame
+camera's calibration from ``/calibration`` unless the rig gives one (else its intrinsics
+from ``/<name>/calibration``, the ``foxglove.CameraCalibration`` the recorder writes with the
+frames: a camera recorded without a rig calibration replays with the model it had). Frame
 times keep the recording's spacing: ``pts`` = recorded time − the recording's
 start, on the shared file timeline (see ``files._TimelineSource``), so the
 cameras of one recording stay in step. The start is the ``mocapd`` metadata's
@@ -10,7 +12,10 @@ cameras of one recording stay in step. The start is the ``mocapd`` metadata's
 camera's first frame is not on the messages' clock (recordings that ``mocapd replay``
 wrote before the recorder took its start from the first message: a wall-clock start
 with file-time frames), so the first frame's time is the start instead. A truncated
-recording plays up to its last whole chunk and logs what was lost once.
+recording plays up to its last whole chunk, logs what was lost once and says so in
+``incomplete``. A message that does not decode (an image that is not one, a payload that
+is not JSON) is skipped with a warning naming the file, camera, seq and time, and counted
+in ``skipped``: the rest of the take plays.
 """
 
 from __future__ import annotations
@@ -21,11 +26,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.errors import DeviceNotAvailable, RecordingError
 from mocapd.drivers.cameras.base import EndOfStream
 from mocapd.drivers.cameras.files import _TimelineSource
 from mocapd.drivers.recording import (
     TOPIC_CALIBRATION,
+    camera_info_topic,
     decode_calibration,
     decode_image,
     depth_topic,
@@ -47,7 +54,12 @@ class McapCamera(_TimelineSource):
     def __init__(self, cfg, camera_model=None):
         super().__init__(cfg, camera_model)
         self.topic = cfg.topic or image_topic(cfg.name)
-        self._depth_topic = depth_topic(self.topic.strip("/").split("/")[0])
+        self._rec_name = self.topic.strip("/").split("/")[0]
+        self._depth_topic = depth_topic(self._rec_name)
+        self._info_topic = camera_info_topic(self._rec_name)
+        self._from_rig_file = False  # the model came from /calibration (it has the extrinsics)
+        #: frames skipped because their message does not decode (see the module docstring)
+        self.skipped = 0
         self._scan = None
         self._it = None
         self._peek = None
@@ -62,7 +74,9 @@ class McapCamera(_TimelineSource):
         p = Path(self.cfg.path)
         if not p.is_file():
             raise DeviceNotAvailable(f"camera {self.name}: recording {p} does not exist")
-        self._scan = iter_recording(p, topics={self.topic, self._depth_topic, TOPIC_CALIBRATION})
+        self._scan = iter_recording(
+            p, topics={self.topic, self._depth_topic, self._info_topic, TOPIC_CALIBRATION}
+        )
         try:
             self._it = iter(self._scan)
             self._peek = next(self._it, None)
@@ -82,25 +96,38 @@ class McapCamera(_TimelineSource):
             if m is None:
                 rep = self._scan.report if self._scan is not None else None
                 if rep is not None and not rep.complete and self.loops == 0:
-                    log.warning("camera %s: recording %s ends early (%s); lost %d bytes", self.name,
-                                self.cfg.path, rep.error, rep.lost_bytes)
+                    self.incomplete = (f"recording {self.cfg.path} ends early ({rep.error}); "
+                                       f"lost {rep.lost_bytes} bytes")  # fmt: skip
+                    log.warning("camera %s: %s", self.name, self.incomplete)
                 raise EndOfStream()
-            if m.topic == TOPIC_CALIBRATION:
-                cams = decode_calibration(m.payload)
-                name = self.topic.strip("/").split("/")[0]
-                if self._given_model is None and name in cams:
-                    self._device_model = cams[name]
+            try:
+                if m.topic == TOPIC_CALIBRATION:
+                    cams = decode_calibration(m.payload)
+                    if self._given_model is None and self._rec_name in cams:
+                        self._device_model = cams[self._rec_name]
+                        self._from_rig_file = True
+                    continue
+                if m.topic == self._info_topic:
+                    if self._given_model is None and not self._from_rig_file:
+                        self._device_model = decode_camera_info(self.name, m.payload)
+                    continue
+                if m.topic != self.topic:
+                    continue
+                img = decode_image(m.payload)
+                t_rec = payload_ns(m.payload, m.log_time_ns)
+            except (RecordingError, KeyError, TypeError, ValueError, AttributeError) as e:
+                self._skip(m, e)
                 continue
-            if m.topic != self.topic:
-                continue
-            img = decode_image(m.payload)
-            t_rec = payload_ns(m.payload, m.log_time_ns)
             depth = None
             nxt = self._peek
-            if nxt is not None and nxt.topic == self._depth_topic and payload_ns(nxt.payload, 0) == t_rec:
+            if nxt is not None and nxt.topic == self._depth_topic and _ns_or_none(nxt) == t_rec:
                 self._next_msg()
-                mm = decode_image(nxt.payload, cv2.IMREAD_UNCHANGED)
-                if mm.shape[:2] == img.shape[:2]:
+                try:
+                    mm = decode_image(nxt.payload, cv2.IMREAD_UNCHANGED)
+                except (RecordingError, KeyError, TypeError, ValueError, AttributeError) as e:
+                    self._skip(nxt, e)
+                    mm = None
+                if mm is not None and mm.shape[:2] == img.shape[:2]:
                     depth = mm.astype(np.float32) * 1e-3
             if self._last_rec_ns is None:  # this camera's first frame
                 start = start_on_message_clock(self._start_ns, t_rec)
@@ -112,6 +139,17 @@ class McapCamera(_TimelineSource):
             self._last_rec_ns = t_rec
             self._pending_depth = depth
             return img, t_rec - self._start_ns, {"recorded_ts_ns": t_rec, "recorded_seq": m.payload.get("seq")}
+
+    def _skip(self, m, e: Exception) -> None:
+        """A message that does not decode: counted, named, left out (only on the first pass)."""
+        if self.loops:
+            return
+        if m.topic == self.topic:
+            self.skipped += 1
+        seq = m.payload.get("seq") if isinstance(m.payload, dict) else None
+        log.warning("camera %s: recording %s: %s message at %.3f s (seq %s) does not decode (%s: %s); "
+                    "skipped", self.name, self.cfg.path, m.topic, m.log_time_ns * 1e-9, seq,
+                    type(e).__name__, e)  # fmt: skip
 
     def _read_internal(self, timeout: float):
         raw = super()._read_internal(timeout)
@@ -131,3 +169,19 @@ class McapCamera(_TimelineSource):
     def _close_internal(self) -> None:
         self._it = None
         self._peek = None
+
+
+def _ns_or_none(m) -> int | None:
+    """A message's payload time, None where the payload has none that reads."""
+    try:
+        return payload_ns(m.payload, 0)
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None
+
+
+def decode_camera_info(name: str, payload: dict) -> CameraModel:
+    """A ``foxglove.CameraCalibration`` payload (what the recorder writes on
+    ``/<camera>/calibration``) → the camera's intrinsics (no extrinsics: R = I, t = 0)."""
+    K = np.asarray(payload["K"], dtype=np.float64).reshape(3, 3)
+    return CameraModel(name, K, np.asarray(payload.get("D") or [0.0] * 5, dtype=np.float64),
+                       (int(payload["width"]), int(payload["height"])))  # fmt: skip
