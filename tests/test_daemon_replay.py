@@ -480,12 +480,11 @@ def test_a_file_that_fails_mid_read_ends_its_camera_instead_of_replaying_again(t
     played again from frame 0 — for ever where the fault is in the file (audit: an MCAP with
     one undecodable frame, `mocapd replay` never ended). The camera ends there now, with
     what it read replayed and the reason in the summary's "ended early" row."""
+    from mocapd.daemon.config import CameraConfig
     from mocapd.daemon.replay import summary_rows
+    from mocapd.drivers.cameras import open_camera
     from mocapd.drivers.cameras.mcap_replay import McapCamera
     from mocapd.drivers.recording import McapRecorder
-
-    from mocapd.daemon.config import CameraConfig
-    from mocapd.drivers.cameras import open_camera
 
     cfg_syn = CameraConfig(name="a", kind="synthetic", path="toy", width=96, height=72, realtime=False)
     with open_camera(cfg_syn) as cam:
