@@ -2,9 +2,9 @@
 
 Runs perception (and lifting) on a video file or an image folder and writes
 
-* ``kp2d`` (T, 26, 2) pixels of the original (distorted) image (NaN: no person),
+* ``kp2d`` (T, 26, 2) pixels of the original (distorted) image (NaN where missing: no person, or conf 0),
 * ``conf`` (T, 26) (0: missing, or not placed in 3D by the lifting), ``kp3d`` (T, 26, 3)
-  camera-space metres (NaN: no person),
+  camera-space metres (NaN where missing),
 * ``timestamps_ns`` (T,), ``found`` (T,) bool, ``presence`` (T,), ``rel_depth`` (T, 26),
 * ``camera`` (name), ``K`` (3, 3), ``dist`` and ``size_wh`` of the camera model used,
   ``keypoint_names`` (the Halpe-26 order): ``mocapd fit`` takes the file as it is.
@@ -126,6 +126,27 @@ def draw_skeleton(
     return out
 
 
+def _match_camera(cams: dict, name: str, where) -> str:
+    """The calibration's camera for an input named ``name``: the one of that name, else the
+    only one whose name contains it or is contained in it, else the only camera there is.
+    Several candidates or none (with several cameras) are a ConfigError: pass --camera."""
+    from mocapd.daemon.errors import ConfigError
+
+    if name in cams:
+        return name
+    near = [k for k in cams if k in name or name in k]
+    if len(near) == 1:
+        return near[0]
+    if len(near) > 1:
+        raise ConfigError(f"{where}: input {name!r} could be camera {' or '.join(map(repr, near))}; "
+                          "pass --camera")  # fmt: skip
+    if len(cams) == 1:
+        only = next(iter(cams))
+        log.info("input %s: using the calibration's only camera %r", name, only)
+        return only
+    raise ConfigError(f"{where}: no camera matches input {name!r} (has {sorted(cams)}); pass --camera")
+
+
 def _camera_model(args, name: str, size_wh):
     from mocapd.calibration.camera import CameraModel
 
@@ -138,11 +159,7 @@ def _camera_model(args, name: str, size_wh):
         from mocapd.daemon.errors import ConfigError
 
         raise ConfigError(f"{args.camera_calib}: no cameras in the calibration")
-    key = (
-        args.camera
-        or next((k for k in cams if k == name or k in name or name in k), None)
-        or next(iter(cams))
-    )
+    key = args.camera or _match_camera(cams, name, args.camera_calib)
     if key not in cams:
         from mocapd.daemon.errors import ConfigError
 
@@ -187,6 +204,14 @@ def main(args) -> int:
         h, w = img.shape[:2]
         if cam is None:
             cam = _camera_model(args, name, (w, h))
+        elif (w, h) != tuple(cam.size_wh):
+            # one K and one size per file; a frame of another size would be lifted with the
+            # first frame's K (its depth wrong by the size ratio) and dropped by the overlay
+            log.error("%s: frame %d is %dx%d, the frames before it %dx%d: one input must keep "
+                      "one image size", src, i, w, h, *cam.size_wh)  # fmt: skip
+            if writer is not None:
+                writer.release()
+            return 2
         kp = det.process(Frame(name, img, ts, i, camera_model=cam))
         rows["timestamps_ns"].append(ts)
         if kp is None:
@@ -198,13 +223,17 @@ def main(args) -> int:
             rows["rel_depth"].append(np.full(N_KP, np.nan))
         else:
             k3 = lift(kp, cam, scale_m=args.stature, depth_unit=det.depth_unit)
-            rows["kp2d"].append(kp.uv_px)
-            # a keypoint the lifting could not place is missing (conf 0), as `mocapd fit` reads it
-            rows["conf"].append(np.where(np.isfinite(k3.xyz_m).all(-1), kp.conf, 0.0))
-            rows["kp3d"].append(k3.xyz_m)
+            # a keypoint the lifting could not place is missing (conf 0), as `mocapd fit` reads
+            # it; a missing keypoint is NaN everywhere (the model's head top and small toes,
+            # which it does not give, were (0, 0) px and the pelvis' 3D position)
+            conf = np.where(np.isfinite(k3.xyz_m).all(-1), kp.conf, 0.0)
+            miss = conf <= 0
+            rows["kp2d"].append(np.where(miss[:, None], np.nan, kp.uv_px))
+            rows["conf"].append(conf)
+            rows["kp3d"].append(np.where(miss[:, None], np.nan, k3.xyz_m))
             rows["found"].append(True)
             rows["presence"].append(kp.presence)
-            rows["rel_depth"].append(kp.rel_depth)
+            rows["rel_depth"].append(np.where(miss, np.nan, kp.rel_depth))
         if args.overlay:
             if writer is None:
                 Path(args.overlay).parent.mkdir(parents=True, exist_ok=True)

@@ -49,3 +49,19 @@ def test_cli_pins_blas_to_one_thread_unless_told_otherwise():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        env={**env, "OPENBLAS_NUM_THREADS": "4"})
     assert r.stdout.strip() == "4"
+
+
+def test_keypoints_verb_matches_the_calibration_camera_by_name():
+    """`cam1` took `cam10`'s calibration (a substring match came before the exact one), and
+    an input matching no camera silently took the first (audit)."""
+    from mocapd.daemon.errors import ConfigError
+    from mocapd.fitting.cli_keypoints import _match_camera
+
+    cams = {"cam10": 0, "cam1": 1, "cam2": 2}
+    assert _match_camera(cams, "cam1", "c.toml") == "cam1"
+    assert _match_camera(cams, "cam2_take3", "c.toml") == "cam2"
+    with pytest.raises(ConfigError, match="could be camera 'cam10' or 'cam1'"):
+        _match_camera(cams, "cam10_cam1", "c.toml")
+    with pytest.raises(ConfigError, match="no camera matches input 'front'.*--camera"):
+        _match_camera(cams, "front", "c.toml")
+    assert _match_camera({"only": 0}, "front", "c.toml") == "only"

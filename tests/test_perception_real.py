@@ -229,6 +229,12 @@ def test_keypoints_verb_writes_the_npz_and_overlay(pose2sim_demo, tmp_path):
     )
     assert z["timestamps_ns"].shape == (8,) and np.all(np.diff(z["timestamps_ns"]) > 0)
     assert str(z["camera"]) == "cam02" and z["found"].all()
+    # a missing keypoint is NaN in 2D and 3D (BlazePose gives no head top: it was (0, 0) px
+    # and the pelvis' 3D position)
+    miss = z["conf"] <= 0
+    assert miss[:, HALPE_INDEX["head"]].all()
+    assert np.isnan(z["kp2d"][miss]).all() and np.isnan(z["kp3d"][miss]).all()
+    assert np.isfinite(z["kp2d"][~miss]).all() and np.isfinite(z["kp3d"][~miss]).all()
     depth = z["kp3d"][:, PELVIS, 2]
     assert np.all((depth > 2.0) & (depth < 7.0))
     cap = cv2.VideoCapture(str(ov))
@@ -324,3 +330,19 @@ def test_a_person_entering_at_the_edge_is_not_taken_upside_down(pose2sim_demo):
     assert found >= 6 and upside_down == 0
     _, upside_down_off = run(180.0)
     assert upside_down_off >= 3
+
+
+def test_keypoints_verb_refuses_an_image_folder_whose_size_changes(pose2sim_demo, tmp_path):
+    """The npz holds one K and one size: frames of another size were lifted with the first
+    frame's K (root depth 3.6 → 7.3 m at half size) and left out of the overlay (audit)."""
+    from mocapd.daemon.cli import main
+
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    for i, img in enumerate(_frames(pose2sim_demo / "videos" / "cam01.mp4", 4)):
+        if i >= 2:
+            img = cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2))
+        cv2.imwrite(str(folder / f"f{i}.jpg"), img)
+    out = tmp_path / "kp.npz"
+    assert main(["keypoints", str(folder), "--out", str(out), "--hfov", "40"]) == 2
+    assert not out.exists()
