@@ -73,6 +73,32 @@ def test_late_frame_is_dropped_and_counted():
     assert g.stats["unknown"] == 1
 
 
+def test_a_tolerance_of_a_frame_period_or_more_still_groups_every_frame():
+    """A camera's next frame lay within "last set + tolerance" and was dropped as late: at
+    60 fps with 20 ms, 40 of 120 frames were lost (audit). Late is now per camera."""
+    period = 1000 / 60
+    for tol, lag in ((20.0, 5.0), (20.0, 12.0), (40.0, 3.0)):
+        g = FrameGrouper(["a", "b"], tolerance_ms=tol, max_wait_ms=40)
+        sets: list[FrameSet] = []
+        for i in range(60):
+            t = 1000 + i * period
+            for cam, off in (("a", 0.0), ("b", lag)):
+                g.push(fr(cam, t + off, i), now_ns=int((t + off) * MS))
+                sets += g.poll(now_ns=int((t + off) * MS))
+        sets += g.flush()
+        assert g.stats["late"] == 0, (tol, lag)
+        assert len(sets) == 60 and all(s.complete for s in sets), (tol, lag)
+        assert [(s.frames["a"].seq, s.frames["b"].seq) for s in sets] == [(i, i) for i in range(60)]
+    # still late: a frame of a camera that was a gap, inside that set's window
+    g = FrameGrouper(["a", "b"], tolerance_ms=20, max_wait_ms=10)
+    g.push(fr("a", 0), now_ns=0)
+    assert len(g.poll(now_ns=11 * MS)) == 1
+    g.push(fr("b", 15), now_ns=12 * MS)
+    assert g.stats["late"] == 1
+    g.push(fr("b", 25), now_ns=13 * MS)  # after the window: the next instant's
+    assert g.stats["late"] == 1
+
+
 def test_out_of_order_push_within_a_camera():
     g = FrameGrouper(["a"], tolerance_ms=5, max_wait_ms=10)
     g.push(fr("a", 33), now_ns=0)

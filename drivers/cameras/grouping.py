@@ -10,7 +10,10 @@ first frame arrived (host clock), then emits the set with the gap — so a dead
 camera delays the others by at most ``max_wait_ms`` and never stops them.
 
 Frames that arrive after their set was emitted are dropped and counted
-(``stats["late"]``); each camera keeps at most ``max_pending`` frames
+(``stats["late"]``): a frame at or before the last one its camera gave to a set, or, where
+its camera was a gap, within that set's window. A tolerance of a frame period or more
+still groups every frame (each set takes one frame per camera). Each camera keeps at most
+``max_pending`` frames
 (oldest dropped, counted in ``stats["overflow"]``).
 """
 
@@ -63,7 +66,9 @@ class FrameGrouper:
         self.tol_ns = int(tolerance_ms * 1e6)
         self.wait_ns = int(max_wait_ms * 1e6)
         self._q: dict[str, deque[tuple[Frame, int]]] = {n: deque(maxlen=max_pending) for n in self.names}
-        self._emitted_ns: int | None = None     # timestamp of the last emitted set's anchor
+        # per camera, the time up to which its frames are decided: its last frame in a set,
+        # or the window's end of the last set it was a gap in (a frame up to there is late)
+        self._decided: dict[str, int | None] = dict.fromkeys(self.names)
         self._lock = threading.Lock()
         self.stats = {"sets": 0, "complete": 0, "gaps": 0, "late": 0, "overflow": 0, "unknown": 0}
 
@@ -75,7 +80,8 @@ class FrameGrouper:
             if q is None:
                 self.stats["unknown"] += 1
                 return
-            if self._emitted_ns is not None and frame.timestamp_ns <= self._emitted_ns + self.tol_ns:
+            done = self._decided[frame.camera]
+            if done is not None and frame.timestamp_ns <= done:
                 self.stats["late"] += 1
                 return
             if len(q) == q.maxlen:
@@ -114,9 +120,13 @@ class FrameGrouper:
                 for n, f in members.items():
                     if f is not None:
                         self._q[n].popleft()
+                        self._decided[n] = f.timestamp_ns
+                    else:
+                        prev = self._decided[n]
+                        end = anchor + self.tol_ns
+                        self._decided[n] = end if prev is None else max(prev, end)
                 ts = [f.timestamp_ns for f in members.values() if f is not None]
                 fs = FrameSet(int(round(sum(ts) / len(ts))), members)
-                self._emitted_ns = anchor
                 self.stats["sets"] += 1
                 if fs.complete:
                     self.stats["complete"] += 1
