@@ -371,3 +371,62 @@ def test_image_folders_read_numbers_by_value(tmp_path):
     for name in ("a_2.png", "b_1.png"):
         (tmp_path / name).write_bytes(b"")
     assert [p.name for p in list_images(tmp_path)][:2] == ["a_2.png", "b_1.png"]
+
+
+def test_the_cameras_of_one_take_loop_in_step(tmp_path):
+    """Each looping source wrapped at its own length, so after the first wrap a camera one
+    frame short of the others ran a frame ahead: its frame 0 carried the others' frame 8
+    time (audit). The rig's sources now wrap together, each loop the longest one's length;
+    an MCAP's loop length comes from its summary, not ``fps``."""
+    import cv2
+
+    from mocapd.daemon.config import CameraConfig
+    from mocapd.drivers.cameras import open_camera, sync_timelines
+
+    for name, n in (("A", 10), ("B", 8)):
+        d = tmp_path / name
+        d.mkdir()
+        for i in range(n):
+            cv2.imwrite(str(d / f"{i:04d}.png"), np.full((16, 16, 3), i * 20, np.uint8))
+    cfgs = [CameraConfig(name=n, kind="images", path=str(tmp_path / n), fps=10, realtime=False, loop=True)
+            for n in "AB"]  # fmt: skip
+    srcs = [open_camera(c) for c in cfgs]
+    for s in srcs:
+        s.open()
+    sync_timelines(srcs)
+    got = {}
+    for s in srcs:
+        got[s.name] = [(f.meta["index"], f.meta["pts_ns"] // 1_000_000) for f in (s.read(1.0) for _ in range(20))]
+        s.close()
+    a, b = dict(map(reversed, got["A"])), dict(map(reversed, got["B"]))
+    assert got["A"][10] == (0, 1000) and got["B"][8] == (0, 1000) and got["B"][16] == (0, 2000)
+    assert all(a[t] == b[t] for t in b if t in a)  # one instant, one recorded frame
+
+    # an MCAP of 60 fps frames, replayed with the config's fps at 30: the wrap is 1/60 s
+    from mocapd.drivers.recording import McapRecorder
+
+    syn = CameraConfig(name="c", kind="synthetic", path="toy", width=32, height=24, fps=60, realtime=False)
+    with open_camera(syn) as cam:
+        frames = [cam.read(1.0) for _ in range(6)]
+    import dataclasses
+
+    path = tmp_path / "take.mcap"
+    with McapRecorder(path) as rec:
+        for i, f in enumerate(frames):
+            rec.write_frame(dataclasses.replace(f, timestamp_ns=10**12 + i * 16_666_667))
+    with open_camera(CameraConfig(name="c", kind="mcap", path=str(path), realtime=False, loop=True,
+                                  fps=30)) as cam:  # fmt: skip
+        pts = [cam.read(1.0).meta["pts_ns"] for _ in range(10)]
+    steps = np.diff(pts) / 1e6
+    assert np.allclose(steps, 1000 / 60, atol=0.01), steps  # the wrap too (was 33.3 ms)
+    # with an 8-frame folder at 60 fps in the rig, the 6-frame take waits for it at each wrap
+    mc = [open_camera(CameraConfig(name="c", kind="mcap", path=str(path), realtime=False, loop=True)),
+          open_camera(CameraConfig(name="d", kind="images", path=str(tmp_path / "B"), realtime=False,
+                                   loop=True, fps=60))]  # fmt: skip
+    for s in mc:
+        s.open()
+    sync_timelines(mc)
+    pts = [mc[0].read(1.0).meta["pts_ns"] for _ in range(8)]
+    for s in mc:
+        s.close()
+    assert round((pts[6] - pts[0]) / 1e6, 1) == round(8 * 1000 / 60, 1)

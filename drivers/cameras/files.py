@@ -8,7 +8,9 @@ when the container gives them, else index / fps). With
 timing); with ``realtime = false`` as fast as the reader asks, still stamped
 on the same timeline, so several files of one take stay in step for the
 frame grouper. ``loop = true`` starts again at the end and keeps the timeline
-running.
+running; the sources of one rig (``sync_timelines``) wrap together, every loop the length
+of the longest of them (``span_ns``), so a camera one frame short of the others stays in
+step instead of running a frame ahead after each wrap.
 
 A file that is missing or does not decode (not a video, cut off before its index, no
 frame decodes) fails ``open()`` at once with DeviceNotAvailable (``retry_open`` is
@@ -78,6 +80,8 @@ class _TimelineSource(CameraSource):
         self._t0: int | None = None
         self._loop_offset_ns = 0
         self._last_pts_ns = 0
+        #: one loop's length on the rig's shared timeline (None: this source's own length)
+        self.loop_span_ns: int | None = None
         self._pending: RawFrame | None = None
         self.loops = 0
 
@@ -90,6 +94,11 @@ class _TimelineSource(CameraSource):
     def close(self) -> None:
         super().close()
         _SharedEpoch.leave(self)
+
+    def span_ns(self) -> int | None:
+        """The source's length in time (its last frame's pts + one frame period), where it is
+        known before playing (None: not known). Subclasses give it."""
+        return None
 
     def _next_image(self) -> tuple[np.ndarray, int, dict]:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -110,7 +119,10 @@ class _TimelineSource(CameraSource):
             except EndOfStream:
                 if not self.cfg.loop:
                     raise
-                self._loop_offset_ns = self._last_pts_ns + self._frame_period_ns()
+                if self.loop_span_ns is not None:  # the rig's loop: every source wraps with it
+                    self._loop_offset_ns = (self.loops + 1) * self.loop_span_ns
+                else:
+                    self._loop_offset_ns = self._last_pts_ns + self._frame_period_ns()
                 self.loops += 1
                 self._rewind()
                 img, pts, meta = self._next_image()
@@ -166,6 +178,10 @@ class VideoFileCamera(_TimelineSource):
 
     def _frame_period_ns(self) -> int:
         return int(round(1e9 / self._fps))
+
+    def span_ns(self) -> int | None:
+        n = self.frame_count
+        return None if not n else n * self._frame_period_ns()
 
     def _next_image(self):
         if self._reader is None:
@@ -233,6 +249,9 @@ class ImageFolderCamera(_TimelineSource):
         if img is None:
             raise DeviceIOError(f"camera {self.name}: cannot decode {p}")
         return img, int(round(i * 1e9 / self.cfg.fps)), {"index": i, "file": p.name}
+
+    def span_ns(self) -> int | None:
+        return len(self.files) * self._frame_period_ns() if self.files else None
 
     def _rewind(self) -> None:
         self._index = 0

@@ -85,6 +85,8 @@ class McapCamera(_TimelineSource):
         meta = self._scan.report.metadata.get("mocapd", {})
         if "start_monotonic_ns" in meta and self._start_ns is None:  # a rewind keeps the start it found
             self._start_ns = int(meta["start_monotonic_ns"])
+        if self.cfg.loop and self.loops == 0:
+            self.span_ns()  # the recording's own frame period for the wrap
 
     def _next_msg(self):
         m, self._peek = self._peek, (next(self._it, None) if self._it is not None else None)
@@ -161,6 +163,30 @@ class McapCamera(_TimelineSource):
 
     def _frame_period_ns(self) -> int:
         return self._period_ns
+
+    def span_ns(self) -> int | None:
+        """The recording's length from its summary (last message − start + one frame
+        period, the period from this camera's message count), None without a summary. The
+        period also becomes the wrap's when looping alone (it was ``fps``'s: a 60 fps take
+        looped with a 33 ms hole at ``fps = 30``)."""
+        try:
+            from mcap.reader import make_reader
+
+            with open(self.cfg.path, "rb") as fh:
+                summ = make_reader(fh).get_summary()
+        except Exception as e:  # a damaged or summary-less file: its own length at its end
+            log.debug("camera %s: no summary in %s (%s)", self.name, self.cfg.path, e)
+            return None
+        st = summ.statistics if summ is not None else None
+        if st is None:
+            return None
+        ids = [c.id for c in summ.channels.values() if c.topic == self.topic]
+        n = sum(st.channel_message_counts.get(i, 0) for i in ids)
+        if n < 2 or st.message_end_time <= st.message_start_time:
+            return None
+        self._period_ns = int(round((st.message_end_time - st.message_start_time) / (n - 1)))
+        start = start_on_message_clock(self._start_ns, st.message_start_time)
+        return int(st.message_end_time - start + self._period_ns)
 
     def _rewind(self) -> None:
         self._it = None
