@@ -23,11 +23,13 @@ says which input.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import os
 import signal
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -37,6 +39,8 @@ from mocapd.daemon.errors import DeviceNotAvailable, MocapError
 
 log = logging.getLogger(__name__)
 SOCKET_NAME = "control.sock"
+# held (flock) by the daemon that serves the socket beside it, for its whole life; holds its pid
+LOCK_NAME = "control.lock"
 # how long a reply waits for the main loop to apply an e-stop or a clear (the client waits 2 s)
 SETTLE_S = 1.5
 
@@ -69,6 +73,18 @@ def client_socket_paths() -> list[Path]:
     return [own] + ([SERVICE_SOCKET] if SERVICE_SOCKET != own and not named else [])
 
 
+class ControlInUse(DeviceNotAvailable):
+    """Another live daemon serves this control socket: this one must not run beside it (the
+    operator's ``mocapd estop`` would reach only one of them)."""
+
+    def __init__(self, path: Path, pid: int | None):
+        self.path, self.pid = path, pid
+        who = f"another mocapd (pid {pid})" if pid else "another mocapd"
+        super().__init__(f"{who} already serves the control socket {path}: refusing to start a second "
+                         f"daemon there (mocapd estop could not stop both); stop it or give this one "
+                         f"its own MOCAPD_RUNTIME_DIR")
+
+
 def _exists(p: Path) -> bool:
     try:
         return p.exists()
@@ -97,21 +113,33 @@ class ControlServer:
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._lock_fd: int | None = None
+        self._bound: tuple[int, int] | None = None  # (st_dev, st_ino) of the socket this server bound
 
     def start(self) -> ControlServer:
-        """Bind and serve. Raises DeviceNotAvailable (socket in use, folder not writable, path too long)."""
+        """Bind and serve. Raises :class:`ControlInUse` when another live daemon serves this
+        socket (or holds its lock), DeviceNotAvailable when it cannot be served (folder not
+        writable, path too long)."""
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-            if self.path.exists():
-                if _alive(self.path):
-                    raise DeviceNotAvailable(f"{self.path}: another mocapd is already serving control here")
-                self.path.unlink()
-            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            old = os.umask(0o177)
+            self._lock_fd = _take_lock(self.path.parent / LOCK_NAME, self.path)
             try:
-                s.bind(str(self.path))
-            finally:
-                os.umask(old)
+                if os.path.lexists(self.path):
+                    state, pid = _probe(self.path)
+                    if state == "alive":  # (a daemon of a version without the lock)
+                        raise ControlInUse(self.path, pid)
+                    self.path.unlink()  # a dead daemon's: nobody listens, and we hold the lock
+                s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+                old = os.umask(0o177)
+                try:
+                    s.bind(str(self.path))
+                finally:
+                    os.umask(old)
+                st = os.lstat(self.path)
+                self._bound = (st.st_dev, st.st_ino)
+            except BaseException:
+                self._release_lock()
+                raise
         except OSError as e:
             raise DeviceNotAvailable(f"control socket {self.path}: {e}") from e
         s.listen(4)
@@ -121,6 +149,11 @@ class ControlServer:
         self._thread.start()
         log.info("control socket %s", self.path)
         return self
+
+    def _release_lock(self) -> None:
+        fd, self._lock_fd = self._lock_fd, None
+        if fd is not None:
+            os.close(fd)  # (the file stays: unlinking a lock file races the next taker)
 
     def _serve(self) -> None:
         while not self._stop.is_set():
@@ -171,7 +204,7 @@ class ControlServer:
         st = t.stats() if hasattr(t, "stats") else {}
         sinks = st.get("sinks", st) if isinstance(st, dict) else {}
         estop = bool(getattr(t, "estopped", latch.tripped if latch else False))
-        out = {"ok": True, "estop": estop, "reason": _reason(latch, sinks) if estop else "",
+        out = {"ok": True, "pid": os.getpid(), "estop": estop, "reason": _reason(latch, sinks) if estop else "",
                "trips": latch.trips if latch else 0, "sinks": _jsonable(sinks)}
         if cmd == "clear":
             out["cleared"] = not estop
@@ -203,10 +236,15 @@ class ControlServer:
                 pass
         if self._thread is not None:
             self._thread.join(2.0)
+        # only the socket this server bound: never one another daemon put there since
+        bound, self._bound = self._bound, None
         try:
-            self.path.unlink()
+            st = os.lstat(self.path)
+            if bound is not None and (st.st_dev, st.st_ino) == bound:
+                self.path.unlink()
         except OSError:
             pass
+        self._release_lock()
 
 
 def _reason(latch, sinks) -> str:
@@ -238,23 +276,72 @@ def _readline(conn: socket.socket, limit: int = 65536) -> str:
     return buf.split(b"\n", 1)[0].decode("utf-8", "replace")
 
 
-def _alive(path: Path) -> bool:
+def _peer_pid(s: socket.socket) -> int | None:
+    """The pid of the process at the other end of a connected Unix socket (Linux SO_PEERCRED)."""
+    cred = _peer_cred(s)
+    return cred[0] if cred and cred[0] > 0 else None
+
+
+def _peer_cred(s: socket.socket) -> tuple[int, int, int] | None:
+    """(pid, uid, gid) of the peer of a connected Unix socket, None where the platform has no
+    SO_PEERCRED."""
+    opt = getattr(socket, "SO_PEERCRED", None)
+    if opt is None:
+        return None
+    try:
+        return struct.unpack("3i", s.getsockopt(socket.SOL_SOCKET, opt, struct.calcsize("3i")))
+    except OSError:
+        return None
+
+
+def _probe(path: Path) -> tuple[str, int | None]:
+    """("alive", pid or None) when something listens at ``path``; ("stale", None) when nobody
+    does (connection refused) or nothing is there. Anything else (a timeout: a busy daemon's
+    full backlog) counts as alive: a socket is never taken away on a guess."""
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(0.5)
     try:
         s.connect(str(path))
-        return True
+        return "alive", _peer_pid(s)
+    except (ConnectionRefusedError, FileNotFoundError):
+        return "stale", None
     except OSError:
-        return False
+        return "alive", None
     finally:
         s.close()
+
+
+def _alive(path: Path) -> bool:
+    return _probe(path)[0] == "alive"
+
+
+def _take_lock(lock: Path, sock: Path) -> int:
+    """Take the control lock beside the socket (flock, non-blocking) and write our pid into it;
+    raise ControlInUse naming the holder's pid when another process holds it. The kernel drops
+    the lock when its holder dies, so a crashed daemon never blocks the next one."""
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0), 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        try:
+            pid = int(os.pread(fd, 32, 0).decode().strip() or 0) or None
+        except (OSError, ValueError):
+            pid = None
+        os.close(fd)
+        raise ControlInUse(sock, pid) from None
+    except OSError:
+        os.close(fd)
+        raise
+    os.ftruncate(fd, 0)
+    os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    return fd
 
 
 def start_control(target, path: str | Path | None = None, status_extra=None, on_estop=None,
                   on_clear=None) -> ControlServer:
     """What the daemon calls once its sinks exist; ``.stop()`` the result at shutdown.
 
-    Raises DeviceNotAvailable when another daemon already serves that socket."""
+    Raises :class:`ControlInUse` when another daemon already serves that socket."""
     return ControlServer(target, path, status_extra, on_estop, on_clear).start()
 
 

@@ -279,10 +279,12 @@ class Service:
         self.cfg = load_config(self.config_path, check_files=True)  # (at least one camera, too)
         if logging.getLogger().level != logging.DEBUG:
             logging.getLogger().setLevel(getattr(logging, self.cfg.daemon.log_level.upper()))
+        # the control socket first: a daemon that another one already serves here refuses before
+        # it opens a port or a device (both would drive the actuators, one e-stop reaching one)
+        self._start_control()
         self._start_preview(self.cfg)
         self.pipeline = self._build(self.cfg)
         self._start_metrics(self.cfg)
-        self._start_control()
         log.info("mocapd running (pid %d, config %s)", os.getpid(), self.cfg.source)
 
     def _start_metrics(self, cfg: Config) -> None:
@@ -301,15 +303,16 @@ class Service:
             log.error("metrics: cannot listen on %s:%d: %s (running without)", cfg.metrics.host, cfg.metrics.port, e)
 
     def _start_control(self) -> None:
-        try:
-            from mocapd.daemon.control import start_control
-        except ImportError as e:
-            log.info("control socket not available: %s", e)
-            return
+        """Serve the control socket. Another live daemon serving it (ControlInUse) is fatal: two
+        daemons of one folder drove the same actuators and ``mocapd estop`` stopped only one."""
+        from mocapd.daemon.control import ControlInUse, start_control
+
         px = _PipelineProxy(self)
         try:
             self.control = start_control(px, on_estop=self.request_estop, on_clear=self.clear_estop,
                                          status_extra=lambda: {"status": self._status_line()})
+        except ControlInUse:
+            raise
         except MocapError as e:  # e-stop by SIGUSR1 still works
             log.error("control socket: %s (mocapd estop will not reach this daemon)", e)
 
@@ -445,6 +448,9 @@ class Service:
         """Ordered: STOPPING=1, stop intake and drain within the limit, sinks
         to safe state, recording flushed, then the endpoints."""
         if self.pipeline is None and self.metrics_server is None and self.preview is None:
+            if self.control is not None:  # (a pipeline that failed to build at start-up)
+                self.control.stop()
+                self.control = None
             self.notify.close()  # nothing was started (e.g. the config was refused)
             return True
         log.info("shutting down%s", " (forced)" if self.force_exit else "")

@@ -344,6 +344,44 @@ def test_control_socket_estop_and_clear_reach_the_pipeline(tmp_path):
     assert not (tmp_path / "run" / "control.sock").exists()
 
 
+def test_a_second_daemon_on_the_same_control_socket_refuses_to_start(tmp_path):
+    """Two daemons in one folder both drove the actuators and ``mocapd estop`` reached only the
+    first: the second now refuses (exit 2, naming the socket and the first's pid) before it
+    opens anything, never says READY, and takes nothing from the first (its socket stays)."""
+    from mocapd.daemon.control import send_command
+
+    rig = FakeRig(fps=100)
+    cfg = write_cfg(tmp_path / "m.toml")
+    svc = Service(cfg, make_components(rig), Notifier(env={}))
+    sock = tmp_path / "run" / "control.sock"
+    lis = NotifyListener(str(tmp_path / "notify2"))
+    out = {}
+
+    def script():
+        try:
+            assert svc.started.wait(5)
+            assert wait_until(sock.exists, 3)
+            env = {**os.environ, "MOCAPD_RUNTIME_DIR": str(tmp_path / "run"),
+                   "NOTIFY_SOCKET": str(tmp_path / "notify2")}
+            out["r"] = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "run", "--config", str(cfg)],
+                                      capture_output=True, text=True, timeout=45, env=env)
+            out["after"] = send_command("status", sock)
+        finally:
+            kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    try:
+        assert svc.run() == 0
+    finally:
+        t.join(70)
+        lis.close()
+    r = out["r"]
+    assert r.returncode == 2, r.stderr
+    assert str(sock) in r.stderr and f"pid {os.getpid()}" in r.stderr and "refusing" in r.stderr
+    assert not any(ln.startswith("READY=1") for ln in lis.lines())
+    assert out["after"]["ok"] and out["after"]["pid"] == os.getpid()  # the first still answers
+
+
 def test_sigterm_during_recording_leaves_a_complete_readable_file(tmp_path):
     rec_mod = pytest.importorskip("mocapd.drivers.recording")
     rig = FakeRig(fps=100)

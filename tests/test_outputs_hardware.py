@@ -695,3 +695,36 @@ def test_ssc32_default_baud_is_the_factory_9600():
     assert s.driver.link.serial.baudrate == 9600
     s.driver.close()
     assert hw_sink("ssc32", 1, baudrate=115200).driver.baudrate == 115200
+
+
+def test_a_serial_port_another_sink_holds_is_refused_and_retried_not_shared():
+    """Two daemons on one port interleaved their commands (and an e-stop reached only one):
+    the port is opened exclusively; the second sink reports the port in use and retries with
+    its back-off, and gets it once the first lets go. loop:// still opens twice (no lock)."""
+    import os
+
+    master, slave = os.openpty()
+    try:
+        port = os.ttyname(slave)
+        chans = [one_channel("maestro", 2, 1500.0, "us", 1000, 2000)]
+        a, b = hw_sink("maestro", chans=chans, port=port), hw_sink("maestro", chans=chans, port=port)
+        a._tick(0.0)
+        assert a.connected, a.last_error
+        b._tick(0.0)
+        assert not b.connected and b.errors == 1
+        assert "in use by another process" in b.last_error and port in b.last_error
+        b._tick(0.05)
+        assert b.errors == 1  # (within its back-off: not retried yet)
+        b._tick(0.2)
+        assert not b.connected and b.errors == 2  # retried, still refused
+        a.driver.close()
+        b._tick(1.0)
+        assert b.connected, b.last_error
+        b.driver.close()
+    finally:
+        os.close(master)
+        os.close(slave)
+    la, lb = hw_sink("maestro", 2), hw_sink("maestro", 2)
+    la._tick(0.0)
+    lb._tick(0.0)
+    assert la.connected and lb.connected

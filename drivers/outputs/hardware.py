@@ -55,10 +55,17 @@ class SerialLink:
         import serial
 
         try:
+            # exclusive: a port another process (a second daemon) holds is refused, not shared:
+            # two writers interleave their commands and an e-stop reaches only one of them.
+            # (POSIX ports: flock, held while open; loop://, socket:// ignore it; Windows ports
+            # are exclusive anyway.) A port already held is a device fault: reported, retried.
             self.serial = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0,
-                                                write_timeout=self.write_timeout)
+                                                write_timeout=self.write_timeout, exclusive=True)
         except (serial.SerialException, OSError, ValueError) as e:
-            raise DeviceNotAvailable(f"serial port {self.url}: {e}") from e
+            why = str(e)
+            if "exclusively lock" in why:
+                why = "in use by another process (a second mocapd?): " + why
+            raise DeviceNotAvailable(f"serial port {self.url}: {why}") from e
 
     @property
     def is_open(self) -> bool:
