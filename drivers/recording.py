@@ -38,7 +38,10 @@ Reading (:func:`read_recording`, :func:`iter_recording`) walks the file record
 by record and stops at the first incomplete or corrupt record, so a file cut
 short by a crash replays up to its last whole chunk; ``lost_bytes`` says how
 much was left unread and ``lost_messages`` how many whole messages the partial
-chunk held (a lower bound).
+chunk held (a lower bound). A chunk whose content is damaged (a CRC mismatch) while
+its record's length still leads to the next record is skipped and named in
+``damaged``; the chunks after it are read (one flipped byte costs one chunk, ~0.5 s,
+not the rest of the take).
 """
 
 from __future__ import annotations
@@ -566,9 +569,12 @@ class RecordedMessage:
 
 @dataclass
 class ScanReport:
-    """How a read went: ``complete`` = the footer was reached; ``lost_bytes``
-    unread at the end; ``lost_messages`` whole messages seen in the partial
-    chunk (a lower bound); ``error`` names what stopped the read early."""
+    """How a read went: ``complete`` = the footer was reached with nothing damaged on the
+    way; ``lost_bytes`` unread at the end plus those of damaged chunks; ``lost_messages``
+    whole messages seen in the partial chunk (a lower bound); ``damaged``: the chunks whose
+    content did not decode (a CRC mismatch, say) while their record's frame held, skipped so
+    that the chunks after them are read; ``error`` names what stopped the read early, or
+    the first damage."""
 
     size_bytes: int = 0
     read_bytes: int = 0
@@ -579,10 +585,12 @@ class ScanReport:
     error: str | None = None
     metadata: dict[str, dict] = field(default_factory=dict)
     topics: Counter = field(default_factory=Counter)   # messages per topic, filtered or not
+    damaged: list[str] = field(default_factory=list)
+    skipped_bytes: int = 0
 
     @property
     def lost_bytes(self) -> int:
-        return self.size_bytes - self.read_bytes
+        return self.size_bytes - self.read_bytes + self.skipped_bytes
 
     @property
     def truncated(self) -> bool:
@@ -615,6 +623,15 @@ def _partial_chunk_messages(body: bytes) -> tuple[int, int | None]:
         n += op == _OP_MESSAGE
         i += 9 + ln
     return n, end
+
+
+def _chunk_span(body: bytes) -> str:
+    """" (messages t0–t1 s)" from a chunk record's own header, "" where it does not read."""
+    try:
+        start, end = struct.unpack_from("<QQ", body, 0)
+    except struct.error:
+        return ""
+    return f" (messages {start * 1e-9:.3f}–{end * 1e-9:.3f} s)"
 
 
 class _Scanner:
@@ -694,6 +711,15 @@ class _Scanner:
                     else:
                         recs = []
                 except Exception as e:  # noqa: BLE001 - a corrupt record ends the readable part
+                    if op == _OP_CHUNK and pos + 9 + length < rep.size_bytes:
+                        # the record's frame held (its length led here): only its content is
+                        # bad. Skip it; the next record starts where the length says
+                        what = f"damaged chunk at byte {pos}{_chunk_span(body)}: {e}"
+                        rep.damaged.append(what)
+                        rep.skipped_bytes += 9 + length
+                        rep.error = rep.error or what
+                        pos += 9 + length
+                        continue
                     rep.read_bytes = pos
                     rep.error = f"corrupt record at byte {pos} (opcode {op:#x}): {e}"
                     return
@@ -702,7 +728,7 @@ class _Scanner:
                 if op == _OP_FOOTER:
                     if f.read(8) == MAGIC:
                         rep.read_bytes = pos + 8
-                        rep.complete = True
+                        rep.complete = not rep.damaged
                     else:
                         rep.read_bytes = pos
                         rep.error = "the closing magic is missing"

@@ -215,6 +215,39 @@ def test_corrupt_chunk_stops_with_earlier_chunks_kept(tmp_path, frames):
     assert not r.complete and r.report.messages > 0 and r.lost_bytes > 0
 
 
+def test_a_damaged_chunk_is_skipped_and_the_chunks_after_it_are_read(tmp_path, frames):
+    """One flipped byte inside chunk 2 of 8 lost the rest of the take (28 of 104 images),
+    though the record's frame still led to the next chunk (the mcap library read 7 whole
+    chunks; audit). The damaged chunk is skipped and named; the others are read."""
+    from mcap.reader import make_reader
+
+    path = tmp_path / "c.mcap"
+    with McapRecorder(path, RecordingConfig(chunk_bytes=4000)) as rec:
+        for _ in range(4):
+            for f in frames:
+                rec.write_frame(f)
+    whole = read_recording(path, images=False).report.topics["/a/image"]
+    with open(path, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 4
+    c = chunks[1]
+    data = bytearray(path.read_bytes())
+    i = c.chunk_start_offset + c.chunk_length - 20  # inside its compressed records
+    data[i] ^= 0xFF
+    path.write_bytes(bytes(data))
+    r = read_recording(path, images=False)
+    rep = r.report
+    assert len(rep.damaged) == 1 and f"byte {c.chunk_start_offset}" in rep.damaged[0]
+    assert not r.complete and rep.error == rep.damaged[0] and rep.lost_bytes == c.chunk_length
+    got = rep.topics["/a/image"]
+    assert whole - 12 < got < whole  # only the damaged chunk's frames are missing
+    with open_camera(CameraConfig(name="a", kind="mcap", path=str(path), realtime=False)) as cam:
+        n = 0
+        while cam.read(1.0) is not None:
+            n += 1
+        assert n == got and "1 damaged chunk(s), skipped" in cam.incomplete
+
+
 def test_dropped_recorder_warns_and_finishes_the_file(tmp_path, frames):
     import gc
     import warnings

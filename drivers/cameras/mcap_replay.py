@@ -98,7 +98,9 @@ class McapCamera(_TimelineSource):
             if m is None:
                 rep = self._scan.report if self._scan is not None else None
                 if rep is not None and not rep.complete and self.loops == 0:
-                    self.incomplete = (f"recording {self.cfg.path} ends early ({rep.error}); "
+                    how = (f"has {len(rep.damaged)} damaged chunk(s), skipped" if rep.damaged
+                           else "ends early")  # fmt: skip
+                    self.incomplete = (f"recording {self.cfg.path} {how} ({rep.error}); "
                                        f"lost {rep.lost_bytes} bytes")  # fmt: skip
                     log.warning("camera %s: %s", self.name, self.incomplete)
                 raise EndOfStream()
