@@ -223,12 +223,65 @@ def test_websocket_slow_client_does_not_hold_others():
             pc = sorted(s.stats()["per_client"], key=lambda c: c["sent"])
             slow_c, fast_c = pc
             assert slow_c["skipped"] > 200 and fast_c["sent"] > slow_c["sent"] + 100
-            assert slow_c["sent"] < 200  # small buffers: the stalled client is not fed a backlog
+            assert slow_c["sent"] <= 8  # it answers no ping: only IN_FLIGHT poses go out to it
     finally:
         stop.set()
         slow.close()
         s.stop(1.0)
     assert s.stats()["client_skips"] > 0
+
+
+def test_websocket_stalled_default_client_gets_few_stale_poses():
+    """A real websockets client at its default settings (permessage-deflate negotiated) stops
+    reading while 300 poses are published, then reads again: it gets at most a couple of dozen
+    stale poses before the newest (not the whole backlog the kernel and library buffers could
+    hold: ~1 KB compressed poses, Linux's doubled SO_SNDBUF, the client's own receive buffer),
+    and fresh ones after; a fast client alongside gets every pose."""
+    from websockets.sync.client import connect
+
+    s = ws_sink(queue=1024)
+    url = f"ws://127.0.0.1:{s.port}/"
+    got: list[int] = []
+    stop = threading.Event()
+    aa = np.zeros((24, 3))
+    try:
+        with connect(url) as slow, connect(url) as fast:
+            assert slow.protocol.extensions and fast.protocol.extensions  # deflate negotiated
+            slow.recv(timeout=2)
+            fast.recv(timeout=2)
+            assert wait_for(lambda: s.stats()["clients"] == 2)
+
+            def reader():
+                while not stop.is_set():
+                    try:
+                        got.append(json.loads(fast.recv(timeout=0.2))["seq"])
+                    except TimeoutError:
+                        continue
+
+            th = threading.Thread(target=reader, daemon=True)
+            th.start()
+            s.submit(make_pose(aa, seq=0))
+            assert json.loads(slow.recv(timeout=2))["seq"] == 0
+            last = 300
+            for i in range(1, last + 1):  # ~3 s at 100 Hz; the slow client does not read
+                s.submit(make_pose(aa, seq=i))
+                time.sleep(0.01)
+            assert wait_for(lambda: got and got[-1] == last, 5.0)
+            time.sleep(0.3)  # let every buffer that will fill, fill
+            stale = []
+            while (seq := json.loads(slow.recv(timeout=2))["seq"]) != last:
+                stale.append(seq)
+            s.submit(make_pose(aa, seq=last + 1))
+            assert json.loads(slow.recv(timeout=2))["seq"] == last + 1  # then fresh poses
+            assert wait_for(lambda: got[-1] == last + 1, 2.0)
+            stop.set()
+            th.join(2)
+    finally:
+        stop.set()
+        s.stop(1.0)
+    assert len(stale) <= 25, f"{len(stale)} stale poses after the stall (first seq {stale[0]})"
+    assert got == list(range(last + 2))  # the fast client got every pose, in order
+    assert s.stats()["drops"] == 0
 
 
 # ----------------------------------------------------------------------- BVH

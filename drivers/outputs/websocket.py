@@ -7,9 +7,17 @@ others get HTTP 401.
 Each client has a single latest-value slot: a pose replaces any pose that
 client has not been sent yet (counted in ``stats()["client_skips"]``), so a
 slow client only ever misses poses; it never delays the others or the sink.
-Each connection's kernel send buffer is kept small (64 KiB) and the library's
-write buffer at 32 KiB, so a stalled client is never fed a backlog of stale
-poses: once it reads again it gets the newest one.
+Flow control counts poses, not bytes: each pose is followed by a WebSocket
+ping, and a client gets a new pose only while fewer than ``IN_FLIGHT`` of its
+pings are unanswered (the client's websockets library answers a ping when it
+takes the frames before it off the socket). A stalled client therefore has at
+most ``IN_FLIGHT`` poses in the network and kernel buffers, whatever their
+sizes and whatever permessage-deflate makes of a pose, plus what its own
+library had queued (websockets' default ``max_queue``: 16 messages); once it
+reads again it gets those, then the newest pose. (A bound in bytes, a small
+SO_SNDBUF plus ``write_limit``, let a client that stalled for 30 s read all
+447 stale poses: deflate made each ~1 KB, Linux doubles SO_SNDBUF, and the
+client's receive buffer was never bounded.)
 
 Messages (text frames, JSON; schema ``mocapd.pose/1``; documented in
 docs/architecture.md):
@@ -30,8 +38,8 @@ import hmac
 import json
 import logging
 import math
-import socket
 import threading
+from collections import deque
 from http import HTTPStatus
 from urllib.parse import parse_qs, urlsplit
 
@@ -44,7 +52,11 @@ from mocapd.fitting.types import HALPE_26, SMPL_JOINTS, SMPL_PARENTS
 log = logging.getLogger(__name__)
 DEFAULT_PORT = 8479
 SCHEMA = "mocapd.pose/1"
-SEND_BUFFER = 64 * 1024  # per-client kernel send buffer (about 25 pose messages)
+# Poses a client's websockets library may not have acknowledged yet (a ping follows each pose).
+# At most this many stale poses sit in the buffers between here and a stalled client, and a fast
+# client gets every pose as long as the pose interval exceeds its round trip time / IN_FLIGHT
+# (8 poses per 130 ms RTT at 60 Hz).
+IN_FLIGHT = 8
 
 
 def _num(x: float, nd: int = 6):
@@ -122,7 +134,7 @@ class WebSocketSink(EventSink):
         self._stopped = asyncio.get_running_loop().create_future()
         try:
             async with serve(self._handler, self.host, self.port, process_request=process_request,
-                             max_queue=4, write_limit=2**15) as server:
+                             max_queue=4) as server:
                 self.port = server.sockets[0].getsockname()[1]
                 ready.set()
                 await self._stopped
@@ -131,27 +143,27 @@ class WebSocketSink(EventSink):
             ready.set()
 
     async def _handler(self, ws) -> None:
-        # A small kernel send buffer: a stalled client then stops taking data after a few poses
-        # and its slot starts skipping, instead of the kernel queueing seconds of stale poses.
-        try:
-            sock = ws.transport.get_extra_info("socket")
-            if sock is not None:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER)
-        except (AttributeError, OSError):
-            pass
         c = _Client()
         self._clients.add(c)
         self.connections += 1
+        unacked: deque = deque()  # pong futures of the pings sent after this client's poses
         try:
             await ws.send(hello_message())
             while not self._closing:
                 await c.event.wait()
                 c.event.clear()
+                while unacked and unacked[0].done():
+                    unacked.popleft()
+                if len(unacked) >= IN_FLIGHT:  # the window is full: wait for the client's library
+                    await unacked.popleft()  # a pong acknowledges its ping and all earlier ones
+                    while unacked and unacked[0].done():
+                        unacked.popleft()
                 if self._closing:
                     break
-                msg, c.latest = c.latest, None
+                msg, c.latest = c.latest, None  # taken after the wait: the newest pose goes out
                 if msg is not None:
                     await ws.send(msg)
+                    unacked.append(await ws.ping())
                     c.sent += 1
         except Exception as e:  # ConnectionClosed and friends: this client is gone, the others go on
             log.debug("websocket client left: %s", e)
