@@ -387,14 +387,18 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     errors = pipe.source_errors
     if errors:
         raise MocapError("cannot replay: " + "; ".join(errors.values()))
-    incomplete = {}
+    incomplete, skipped = {}, {}
     for name, srcs in sources.items():
         notes = [n for s in srcs if (n := getattr(s, "incomplete", None))]
         if notes:
             incomplete[name] = notes[0]
+        n_skip = max((getattr(s, "skipped", 0) for s in srcs), default=0)
+        if n_skip:
+            skipped[name] = n_skip
     return ReplayRun(results, [c.name for c in cfg.cameras], wall, pipe.stats(), pipe.metrics.summary(),
                      getattr(pipe, "recording_file", None),
-                     {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete},
+                     {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete,
+                      "skipped": skipped},
                      dict(pipe.calibration))
 
 
@@ -421,6 +425,8 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         rows.append((f"sink {name}", ", ".join(f"{k} {st[k]}" for k in keys) or "-"))
     for name, note in run.extra.get("incomplete", {}).items():
         rows.append((f"{name} ended early", note))
+    for name, n in run.extra.get("skipped", {}).items():
+        rows.append((f"{name} skipped", f"{n} frame(s) that do not decode (named in the log)"))
     return rows
 
 

@@ -512,3 +512,31 @@ def test_a_file_that_fails_mid_read_ends_its_camera_instead_of_replaying_again(t
     note = run.extra["incomplete"]["a"]
     assert "read failed after 6 frames" in note and "disk gone" in note
     assert ("a ended early", note) in summary_rows(run)
+
+
+def test_an_image_folder_with_a_bad_image_replays_the_rest_and_says_so(tmp_path):
+    """A bad image raised a read error, reported as a camera "reconnecting"; the file
+    source's read error now ends its camera, so the folder skips the bad image itself,
+    names it in the log and in the summary's "skipped" row, and plays the rest."""
+    import cv2
+
+    from mocapd.daemon.config import CameraConfig
+    from mocapd.daemon.replay import summary_rows
+    from mocapd.drivers.cameras import open_camera
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    cfg_syn = CameraConfig(name="a", kind="synthetic", path="toy", width=96, height=72, realtime=False)
+    with open_camera(cfg_syn) as cam:
+        for i in range(8):
+            cv2.imwrite(str(folder / f"f{i}.png"), cam.read(1.0).image_bgr)
+    (folder / "f3.png").write_bytes(b"not a png")
+    from mocapd.daemon.config import validate_dict
+
+    cfg = validate_dict({"cameras": [{"name": "imgs", "kind": "images", "path": str(folder), "fps": 30,
+                                      "realtime": False}],
+                         "recording": {"enabled": False}, "outputs": []}, "<test>")  # fmt: skip
+    run, err = _in_thread(lambda: run_replay(cfg, fast=True, components=_real_video_components(FakeRig())), 60)
+    assert err is None and run.frames == 7
+    assert run.extra["skipped"] == {"imgs": 1} and not run.extra["incomplete"]
+    assert ("imgs skipped", "1 frame(s) that do not decode (named in the log)") in summary_rows(run)

@@ -230,6 +230,8 @@ class ImageFolderCamera(_TimelineSource):
         super().__init__(cfg, camera_model)
         self.files: list[Path] = []
         self._index = 0
+        #: images skipped because they do not decode
+        self.skipped = 0
 
     def _open_internal(self) -> None:
         folder = Path(self.cfg.path)
@@ -240,15 +242,19 @@ class ImageFolderCamera(_TimelineSource):
             raise DeviceNotAvailable(f"camera {self.name}: no images ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
 
     def _next_image(self):
-        if self._index >= len(self.files):
-            raise EndOfStream()
-        i = self._index
-        p = self.files[i]
-        self._index += 1
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise DeviceIOError(f"camera {self.name}: cannot decode {p}")
-        return img, int(round(i * 1e9 / self.cfg.fps)), {"index": i, "file": p.name}
+        while True:
+            if self._index >= len(self.files):
+                raise EndOfStream()
+            i = self._index
+            p = self.files[i]
+            self._index += 1
+            img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if img is not None:
+                return img, int(round(i * 1e9 / self.cfg.fps)), {"index": i, "file": p.name}
+            # one bad image costs its own slot on the timeline, not the rest of the folder
+            if not self.loops:
+                self.skipped += 1
+                log.warning("camera %s: image %s does not decode; skipped", self.name, p)
 
     def span_ns(self) -> int | None:
         return len(self.files) * self._frame_period_ns() if self.files else None
