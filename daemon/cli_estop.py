@@ -1,8 +1,9 @@
 """``mocapd estop``: latch (or ``--clear``) the emergency stop of the running daemon.
 
 Talks to the daemon's control socket (see :mod:`mocapd.daemon.control`).
-Exit status 0 when the daemon answered and did what was asked; 1 when none is running, it
-refused the request, or it refused a ``--clear`` (an e-stop input still active: the e-stop stays
+Exit status 0 when the daemon answered and did what was asked; 1 when none is running, the
+socket's folder or its server is not to be trusted (another user's folder, one others can
+write: the reason on stderr), it refused the request, or it refused a ``--clear`` (an e-stop input still active: the e-stop stays
 latched, the reason on stderr).
 The same latch is tripped by ``kill -USR1 <pid>``.
 """

@@ -11,7 +11,10 @@ The daemon (``mocapd.daemon.service``) calls :func:`start_control` with its
 Runtime dir: ``$MOCAPD_RUNTIME_DIR``, else ``$RUNTIME_DIRECTORY`` (systemd
 ``RuntimeDirectory=``), else ``$XDG_RUNTIME_DIR/mocapd``, else
 ``/tmp/mocapd-<uid>``; created 0700, the socket is 0600 (only the daemon's
-user can stop or clear).
+user can stop or clear). A folder that another user owns or that others can write is refused
+by the daemon and by the client (:func:`check_runtime_dir`): in a shared ``/tmp`` anyone can
+make ``/tmp/mocapd-<uid>`` first and answer ``mocapd estop`` themselves. One daemon per socket
+(``control.lock`` beside it, flock'd): a second is refused (:class:`ControlInUse`).
 
 Wire format: the client sends one line of JSON ``{"cmd": "estop" | "clear" |
 "status"}`` and reads one line of JSON back: ``{"ok": true, "estop": bool,
@@ -29,6 +32,7 @@ import logging
 import os
 import signal
 import socket
+import stat
 import struct
 import threading
 import time
@@ -73,7 +77,68 @@ def client_socket_paths() -> list[Path]:
     return [own] + ([SERVICE_SOCKET] if SERVICE_SOCKET != own and not named else [])
 
 
-class ControlInUse(DeviceNotAvailable):
+class ControlRefused(DeviceNotAvailable):
+    """The daemon must not run with this control socket (a fault of the set-up, not a device
+    that may come back): the service refuses to start."""
+
+
+class UnsafeRuntimeDir(ControlRefused):
+    """The runtime folder is owned by another user or writable by others: whoever can write
+    there can replace the socket and answer ``mocapd estop`` with a fake "LATCHED"."""
+
+
+def _user(uid: int) -> str:
+    try:
+        import pwd
+
+        return f"{pwd.getpwuid(uid).pw_name} (uid {uid})"
+    except (ImportError, KeyError):
+        return f"uid {uid}"
+
+
+def _root_controlled(d: Path) -> bool:
+    """``d`` is a folder only root can create entries in (``/run``, ``/var/run``): a folder
+    placed in it was placed by root or with its leave (systemd's RuntimeDirectory=)."""
+    try:
+        st = os.stat(d)
+    except OSError:
+        return False
+    return stat.S_ISDIR(st.st_mode) and st.st_uid == 0 and not st.st_mode & 0o022
+
+
+def check_runtime_dir(d: Path, client: bool = False) -> os.stat_result:
+    """Refuse (:class:`UnsafeRuntimeDir`) a control folder someone else could write to.
+
+    The daemon's folder must be its own user's and writable by nobody else (no group or other
+    write bit). A client (``mocapd estop``) also trusts a folder owned by root, or placed in a
+    folder only root can write (the system service's ``/run/mocapd``, owned by its user), but
+    never one that someone else made in a shared folder like ``/tmp`` (``/tmp/mocapd-<uid>``
+    is a predictable name)."""
+    uid = os.geteuid()
+    why = None
+    try:
+        lst = os.lstat(d)
+        st = os.stat(d)
+    except OSError as e:
+        raise UnsafeRuntimeDir(f"control folder {d}: {e.strerror}") from e
+    if stat.S_ISLNK(lst.st_mode) and lst.st_uid not in (uid, 0):
+        why = f"is a symbolic link owned by {_user(lst.st_uid)}"
+    elif not stat.S_ISDIR(st.st_mode):
+        why = "is not a folder"
+    elif st.st_mode & 0o022:
+        who = "everyone" if st.st_mode & 0o002 else "its group"
+        why = f"is writable by {who} (mode {stat.S_IMODE(st.st_mode):04o})"
+    elif st.st_uid != uid and not (client and (st.st_uid == 0 or _root_controlled(d.parent))):
+        why = f"is owned by {_user(st.st_uid)}, not {_user(uid)}"
+    if why is not None:
+        raise UnsafeRuntimeDir(
+            f"control folder {d} {why}: someone else could replace the control socket there; "
+            f"refusing to use it (make it {_user(uid).split(' ')[0]}'s with mode 0700, or set "
+            f"MOCAPD_RUNTIME_DIR)")
+    return st
+
+
+class ControlInUse(ControlRefused):
     """Another live daemon serves this control socket: this one must not run beside it (the
     operator's ``mocapd estop`` would reach only one of them)."""
 
@@ -122,6 +187,7 @@ class ControlServer:
         writable, path too long)."""
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+            check_runtime_dir(self.path.parent)
             self._lock_fd = _take_lock(self.path.parent / LOCK_NAME, self.path)
             try:
                 if os.path.lexists(self.path):
@@ -361,7 +427,9 @@ def install_estop_signal(fanout, signum: int = signal.SIGUSR1) -> Callable[[], N
 
 
 def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0) -> dict:
-    """Send one command to a running daemon; raises DeviceNotAvailable when none listens.
+    """Send one command to a running daemon; raises DeviceNotAvailable when none listens,
+    :class:`UnsafeRuntimeDir` when the socket's folder or its server is not to be trusted
+    (see :func:`check_runtime_dir`; the server's uid by SO_PEERCRED where there is one).
     Without ``path``: the first of :func:`client_socket_paths` that exists."""
     if path is None:
         tried = client_socket_paths()
@@ -370,10 +438,21 @@ def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0)
             raise DeviceNotAvailable("no running mocapd at " + " or ".join(map(str, tried))
                                      + " (--socket names another)")
     p = Path(path)
+    try:
+        folder = check_runtime_dir(p.parent, client=True)
+    except UnsafeRuntimeDir as e:
+        if not _exists(p.parent):  # (nothing there at all: say so, as before)
+            raise DeviceNotAvailable(f"no running mocapd at {p} (no folder {p.parent})") from e
+        raise
     s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
     s.settimeout(timeout)
     try:
         s.connect(str(p))
+        cred = _peer_cred(s)
+        if cred is not None and cred[1] not in (os.geteuid(), 0, folder.st_uid):
+            raise UnsafeRuntimeDir(f"control socket {p} is served by {_user(cred[1])} (pid {cred[0]}), "
+                                   f"not by {_user(folder.st_uid)} who owns its folder: not a mocapd to "
+                                   f"trust; refusing to talk to it")
         s.sendall((json.dumps({"cmd": cmd}) + "\n").encode())
         line = _readline(s)
     except (FileNotFoundError, ConnectionRefusedError) as e:

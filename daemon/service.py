@@ -304,14 +304,15 @@ class Service:
 
     def _start_control(self) -> None:
         """Serve the control socket. Another live daemon serving it (ControlInUse) is fatal: two
-        daemons of one folder drove the same actuators and ``mocapd estop`` stopped only one."""
-        from mocapd.daemon.control import ControlInUse, start_control
+        daemons of one folder drove the same actuators and ``mocapd estop`` stopped only one; so
+        is a folder someone else could write (UnsafeRuntimeDir: a socket there can be replaced)."""
+        from mocapd.daemon.control import ControlRefused, start_control
 
         px = _PipelineProxy(self)
         try:
             self.control = start_control(px, on_estop=self.request_estop, on_clear=self.clear_estop,
                                          status_extra=lambda: {"status": self._status_line()})
-        except ControlInUse:
+        except ControlRefused:
             raise
         except MocapError as e:  # e-stop by SIGUSR1 still works
             log.error("control socket: %s (mocapd estop will not reach this daemon)", e)

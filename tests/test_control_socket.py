@@ -79,3 +79,109 @@ def test_stop_never_unlinks_a_socket_it_does_not_own(tmp_path):
         assert sock.exists()
     finally:
         theirs.close()
+
+
+# ------------------------------------------------------- whose folder the socket is in
+def _shared_tmp(tmp_path):
+    """A folder like /tmp: everyone may create entries (sticky)."""
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o1777)
+    return shared
+
+
+@pytest.mark.parametrize("mode", [0o777, 0o770, 0o1777])
+def test_a_folder_others_can_write_is_refused_by_daemon_and_client(tmp_path, mode, capsys):
+    from mocapd.daemon.cli import main as cli_main
+    from mocapd.daemon.control import UnsafeRuntimeDir
+
+    d = tmp_path / "run"
+    d.mkdir()
+    d.chmod(mode)
+    with pytest.raises(UnsafeRuntimeDir, match="writable by"):
+        start_control(Target(), d / "control.sock")
+    assert not (d / "control.sock").exists()
+    # a socket put there by someone (here: us, standing in for them) is not talked to
+    other = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    other.bind(str(d / "control.sock"))
+    other.listen(1)
+    try:
+        with pytest.raises(UnsafeRuntimeDir, match=f"{d}.*writable by"):
+            send_command("estop", d / "control.sock")
+        assert cli_main(["estop", "--socket", str(d / "control.sock")]) == 1
+        err = capsys.readouterr().err
+        assert "writable by" in err and "LATCHED" not in err
+    finally:
+        other.close()
+
+
+def test_the_own_folder_is_fine_and_a_missing_one_says_no_daemon(tmp_path):
+    from mocapd.daemon.errors import DeviceNotAvailable
+
+    d = tmp_path / "run"
+    srv = start_control(Target(), d / "control.sock")
+    try:
+        assert (d.stat().st_mode & 0o777) == 0o700
+        assert send_command("status", d / "control.sock")["ok"]
+    finally:
+        srv.stop()
+    with pytest.raises(DeviceNotAvailable, match="no running mocapd"):
+        send_command("status", tmp_path / "nothing" / "control.sock")
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to make a folder another user owns")
+def test_a_folder_another_user_made_in_shared_tmp_is_refused(tmp_path):
+    """The audit's squat: ``nobody`` made /tmp/mocapd-0 first and answered root's
+    ``mocapd estop`` with a fake LATCHED."""
+    from mocapd.daemon.control import UnsafeRuntimeDir
+
+    d = _shared_tmp(tmp_path) / "mocapd-0"
+    d.mkdir(mode=0o700)
+    os.chown(d, 65534, 65534)
+    with pytest.raises(UnsafeRuntimeDir, match="owned by .*uid 65534"):
+        start_control(Target(), d / "control.sock")
+    other = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    other.bind(str(d / "control.sock"))
+    other.listen(1)
+    try:
+        with pytest.raises(UnsafeRuntimeDir, match="owned by .*uid 65534"):
+            send_command("estop", d / "control.sock")
+    finally:
+        other.close()
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not hasattr(socket, "SO_PEERCRED"),
+                    reason="needs root (a server of another uid) and SO_PEERCRED")
+def test_a_server_of_another_user_is_refused_by_its_peer_uid():
+    import shutil
+    import subprocess
+    import tempfile
+    import time
+    from pathlib import Path
+
+    from mocapd.daemon.control import UnsafeRuntimeDir
+
+    base = Path(tempfile.mkdtemp(prefix="mocapd-test-"))  # (pytest's tmp_path: nobody cannot enter)
+    base.chmod(0o711)
+    d = base / "run"
+    d.mkdir()
+    d.chmod(0o777)
+    sock = d / "control.sock"
+    code = ("import socket, sys, time\n"
+            "s = socket.socket(socket.AF_UNIX); s.bind(sys.argv[1]); s.listen(4)\n"
+            "print('up', flush=True)\n"
+            "while True:\n"
+            "    c, _ = s.accept(); c.recv(4096)\n"
+            "    c.sendall(b'{\"ok\": true, \"estop\": true, \"reason\": \"fake\"}\\n'); c.close()\n")
+    p = subprocess.Popen(["/usr/bin/python3", "-c", code, str(sock)], user=65534, stdout=subprocess.PIPE,
+                         text=True)
+    try:
+        assert p.stdout.readline().strip() == "up"
+        d.chmod(0o700)  # the folder is ours again, but the socket in it is theirs
+        time.sleep(0.05)
+        with pytest.raises(UnsafeRuntimeDir, match="served by .*uid 65534"):
+            send_command("estop", sock)
+    finally:
+        p.kill()
+        p.wait(5)
+        shutil.rmtree(base, ignore_errors=True)

@@ -382,6 +382,21 @@ def test_a_second_daemon_on_the_same_control_socket_refuses_to_start(tmp_path):
     assert out["after"]["ok"] and out["after"]["pid"] == os.getpid()  # the first still answers
 
 
+def test_a_runtime_folder_others_can_write_is_refused_at_start(tmp_path):
+    from mocapd.daemon.control import UnsafeRuntimeDir
+
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run").chmod(0o777)
+    rig = FakeRig(fps=100)
+    svc = Service(write_cfg(tmp_path / "m.toml"), make_components(rig), Notifier(env={}))
+    try:
+        with pytest.raises(UnsafeRuntimeDir, match="writable by everyone"):
+            svc.run()
+    finally:
+        svc.should_exit = True
+    assert svc.pipeline is None and not rig.opens  # refused before anything opened
+
+
 def test_sigterm_during_recording_leaves_a_complete_readable_file(tmp_path):
     rec_mod = pytest.importorskip("mocapd.drivers.recording")
     rig = FakeRig(fps=100)
