@@ -21,6 +21,9 @@ Messages (JSON text frames), server → page:
 - ``{"type": "estop", "latched": bool}``
 page → server: ``{"type": "estop"}`` latches the daemon's emergency stop
 (clearing is deliberately not offered on the page: use ``mocapd estop --clear``).
+
+The feed (``/ws``) accepts only the page's own origins and clients without an ``Origin``
+header (:func:`page_origins`): another site open in the browser gets HTTP 403.
 """
 
 from __future__ import annotations
@@ -47,6 +50,29 @@ log = logging.getLogger(__name__)
 STATIC = Path(__file__).resolve().parent / "static"
 MATCH_WAIT_S = 1.0  # a view waits at most this long for its pose, then goes out with the newest
 MATCH_TOL_NS = 8_000_000  # a pose within 8 ms of a frame's capture time was fitted from it (< 1/2 frame at 60 fps)
+
+
+_WILDCARD = ("", "0.0.0.0", "::", "*")
+
+
+def page_origins(host: str, port: int) -> list:
+    """The ``Origin`` values the feed accepts: the page's own (``http://127.0.0.1:PORT``,
+    ``http://localhost:PORT``, ``http://[::1]:PORT``, the configured host; for a wildcard bind
+    the machine's name) and none at all (a script, ``websockets`` client). A page of any other
+    site open in the same browser is refused (HTTP 403): it could read the camera images and
+    press the e-stop. DNS rebinding is refused as well, as the Origin is then the other site's
+    name."""
+    import socket
+
+    names = ["127.0.0.1", "localhost", "::1"]
+    if host in _WILDCARD:
+        names += [socket.gethostname(), socket.getfqdn()]
+    else:
+        names.append(host)
+    out: list = [None]
+    for n in dict.fromkeys(x.lower() for x in names if x):
+        out.append(f"http://[{n}]:{port}" if ":" in n else f"http://{n}:{port}")
+    return out
 
 
 class _Client:
@@ -189,9 +215,13 @@ class PreviewServer:
         from websockets.asyncio.server import serve
 
         self._shutdown_event = asyncio.Event()
+        # the page's own origins only (filled in once the port is known: a port 0 is chosen at
+        # bind; until then only clients without an Origin header get in, never a browser page)
+        origins: list = [None]
         async with serve(self._handler, self.host, self.port, process_request=self._http,
-                         max_size=2**16, compression=None) as server:
+                         max_size=2**16, compression=None, origins=origins) as server:
             self.port = server.sockets[0].getsockname()[1]
+            origins[:] = page_origins(self.host, self.port)
             self._ready.set()
             await self._shutdown_event.wait()
 

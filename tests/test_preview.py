@@ -99,6 +99,34 @@ def test_feed_hello_pose_frame_and_estop(server):
     assert len(server.pressed) == 1 and server.estop_latched
 
 
+def test_feed_refuses_pages_of_other_origins(server):
+    """A foreign page open in the same browser could read the camera JPEGs and press the
+    e-stop: only the page's own origins (and clients without an Origin) reach the feed."""
+    from websockets.exceptions import InvalidStatus
+
+    url = f"ws://127.0.0.1:{server.port}/ws"
+    for bad in ("http://evil.example", f"http://evil.example:{server.port}", "null",
+                f"http://127.0.0.1:{server.port + 1}", f"https://127.0.0.1:{server.port}"):
+        with pytest.raises(InvalidStatus) as ei:
+            with connect(url, origin=bad) as ws:
+                ws.send(json.dumps({"type": "estop"}))
+        assert ei.value.response.status_code == 403, bad
+    assert not server.pressed and not server.estop_latched
+    for good in (f"http://127.0.0.1:{server.port}", f"http://localhost:{server.port}", None):
+        with connect(url, origin=good) as ws:
+            assert recv_type(ws, "hello")["type"] == "hello"
+
+
+def test_page_origins_follow_the_bind_host():
+    from mocapd.daemon.preview import page_origins
+
+    assert page_origins("127.0.0.1", 8478) == [None, "http://127.0.0.1:8478", "http://localhost:8478",
+                                               "http://[::1]:8478"]
+    assert "http://mocap-rig.local:9000" in page_origins("mocap-rig.local", 9000)
+    assert "http://192.168.1.5:8478" in page_origins("192.168.1.5", 8478)
+    assert "http://[fe80::1]:8478" in page_origins("fe80::1", 8478)
+
+
 def test_nan_pose_is_not_sent(server):
     with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
         recv_type(ws, "hello")
