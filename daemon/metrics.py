@@ -5,7 +5,8 @@ the demo's summary table and the benches). :class:`PipelineMetrics` holds a
 private prometheus-client registry per pipeline: histograms of per-stage and
 end-to-end latency, plus a collector that reads the pipeline's counters at
 scrape time (per-stage fps, drops, reconnects, tracking ratio, sink stats).
-:func:`serve` exposes it over HTTP on 127.0.0.1 by default;
+:meth:`PipelineMetrics.carry_over` keeps the counters and histograms counting across a
+reload (the service hands each new pipeline the one it replaces). :func:`serve` exposes it over HTTP on 127.0.0.1 by default;
 :func:`scrape` and :func:`format_status` are what ``mocapd status`` uses.
 """
 
@@ -99,8 +100,35 @@ class PipelineMetrics:
         self.windows: dict[str, LatencyWindow] = collections.defaultdict(LatencyWindow)
         self.rates: dict[str, RateMeter] = collections.defaultdict(RateMeter)
         self._stats_fn = stats_fn
+        # what the pipelines before this one counted (a reload): added to this one's counters
+        self.counter_base: dict[str, dict[tuple, float]] = {}
         if stats_fn is not None:
             self.registry.register(_StatsCollector(self))
+
+    def carry_over(self, prev: PipelineMetrics) -> None:
+        """Go on counting where ``prev`` (the pipeline a reload replaces) stopped: a Prometheus
+        counter or histogram resets only when the process restarts (every SIGHUP reset
+        ``mocapd_poses_published_total`` and the latency histograms to 0). Call it before this
+        pipeline starts: its histograms become ``prev``'s, its counters start from ``prev``'s
+        totals (read now: ``prev`` has stopped)."""
+        for mine, theirs in ((self.stage_latency, prev.stage_latency), (self.e2e_latency, prev.e2e_latency)):
+            self.registry.unregister(mine)
+            self.registry.register(theirs)
+        self.stage_latency, self.e2e_latency = prev.stage_latency, prev.e2e_latency
+        self.counter_base = prev.counter_totals()
+
+    def counter_totals(self) -> dict[str, dict[tuple, float]]:
+        """This pipeline's counters as exported now (its base plus its own ``stats()``)."""
+        out = {k: dict(v) for k, v in self.counter_base.items()}
+        try:
+            now = counter_values(self._stats_fn()) if self._stats_fn is not None else {}
+        except Exception:  # (its counts are lost, the base is kept)
+            now = {}
+        for name, vals in now.items():
+            d = out.setdefault(name, {})
+            for key, v in vals.items():
+                d[key] = d.get(key, 0) + v
+        return out
 
     def stage(self, name: str, seconds: float) -> None:
         self.stage_latency.labels(name).observe(seconds)
@@ -122,6 +150,32 @@ class PipelineMetrics:
         return out
 
 
+#: the counters read from ``Pipeline.stats()`` at scrape time: name -> (help, label names)
+COUNTERS: dict[str, tuple[str, list[str]]] = {
+    "mocapd_drops": ("values dropped by a latest-value mailbox or queue", ["where"]),
+    "mocapd_camera_reconnects": ("camera reconnects", ["camera"]),
+    "mocapd_camera_failures": ("camera read/open failures", ["camera"]),
+    "mocapd_camera_frames": ("frames delivered by each camera", ["camera"]),
+    "mocapd_sets_fused": ("frame sets fused, by how many camera views they held", ["views"]),
+    "mocapd_poses_published": ("poses handed to the sinks", []),
+}
+
+
+def counter_values(s: dict) -> dict[str, dict[tuple, float]]:
+    """{counter name: {label values: value}} of one ``stats()`` dict."""
+    out: dict[str, dict[tuple, float]] = {k: {} for k in COUNTERS}
+    for k, v in s.get("drops", {}).items():
+        out["mocapd_drops"][(k,)] = v
+    for cam, c in s.get("cameras", {}).items():
+        out["mocapd_camera_reconnects"][(cam,)] = c.get("reconnects", 0)
+        out["mocapd_camera_failures"][(cam,)] = c.get("failures", 0)
+        out["mocapd_camera_frames"][(cam,)] = c.get("frames", 0)
+    for n, v in s.get("set_views", {}).items():
+        out["mocapd_sets_fused"][(str(n),)] = v
+    out["mocapd_poses_published"][()] = s.get("published", 0)
+    return out
+
+
 class _StatsCollector:
     def __init__(self, m: PipelineMetrics):
         self.m = m
@@ -138,32 +192,23 @@ class _StatsCollector:
             s = self.m._stats_fn()
         except Exception:  # a scrape must never take the pipeline down
             return
-        drops = CounterMetricFamily("mocapd_drops", "values dropped by a latest-value mailbox or queue", labels=["where"])
-        for k, v in s.get("drops", {}).items():
-            drops.add_metric([k], v)
-        yield drops
-        rec = CounterMetricFamily("mocapd_camera_reconnects", "camera reconnects", labels=["camera"])
-        fails = CounterMetricFamily("mocapd_camera_failures", "camera read/open failures", labels=["camera"])
-        frames = CounterMetricFamily("mocapd_camera_frames", "frames delivered by each camera", labels=["camera"])
+        now = counter_values(s)
+        for name, (helptext, labels) in COUNTERS.items():
+            fam = CounterMetricFamily(name, helptext, labels=labels)
+            base = self.m.counter_base.get(name, {})
+            for key in {**base, **now[name]}:  # (a camera a reload removed keeps its total)
+                fam.add_metric(list(key), base.get(key, 0) + now[name].get(key, 0))
+            yield fam
         up = GaugeMetricFamily("mocapd_camera_up", "1 while the camera delivers frames", labels=["camera"])
         for cam, c in s.get("cameras", {}).items():
-            rec.add_metric([cam], c.get("reconnects", 0))
-            fails.add_metric([cam], c.get("failures", 0))
-            frames.add_metric([cam], c.get("frames", 0))
             up.add_metric([cam], 1.0 if c.get("up") else 0.0)
-        yield from (rec, fails, frames, up)
-        sv = CounterMetricFamily("mocapd_sets_fused", "frame sets fused, by how many camera views they held",
-                                 labels=["views"])
-        for n, v in s.get("set_views", {}).items():
-            sv.add_metric([str(n)], v)
-        yield sv
+        yield up
         tr = s.get("tracking", {})
         yield GaugeMetricFamily("mocapd_tracking_ratio", "fraction of frames with a good pose", value=tr.get("ratio", 0.0))
         st = GaugeMetricFamily("mocapd_tracking_state", "1 for the current tracking state", labels=["state"])
         for name in ("tracking", "lost", "reacquired", "none"):
             st.add_metric([name], 1.0 if (tr.get("state") or "none") == name else 0.0)
         yield st
-        yield CounterMetricFamily("mocapd_poses_published", "poses handed to the sinks", value=s.get("published", 0))
         if s.get("fit_path") in ("compiled", "numpy"):
             yield GaugeMetricFamily("mocapd_fit_compiled", "1 when the fit runs on the compiled kernels, 0 while "
                                     "they compile (numpy path)", value=1.0 if s["fit_path"] == "compiled" else 0.0)

@@ -78,7 +78,8 @@ def setup_service_logging(level: str = "info", verbose: bool = False) -> None:
 
 
 class _RegistryProxy:
-    """A collector that serves the *current* pipeline's metrics (survives reloads)."""
+    """A collector that serves the *current* pipeline's metrics (survives reloads; each new
+    pipeline's counters and histograms go on from the one it replaced: ``carry_over``)."""
 
     def __init__(self, svc: Service):
         self.svc = svc
@@ -257,6 +258,8 @@ class Service:
         before they start (see :meth:`_components_for_build`)."""
         try:
             p = Pipeline(cfg, self._components_for_build())
+            if self.pipeline is not None:  # a reload: counters go on from the replaced pipeline's
+                p.metrics.carry_over(self.pipeline.metrics)
             if self.preview is not None:
                 p.add_view_listener(self.preview.publish_view)
                 p.add_pose_listener(self.preview.publish_pose)

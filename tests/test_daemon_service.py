@@ -309,6 +309,48 @@ def test_metrics_endpoint_and_status_table(tmp_path):
     assert cli.returncode == 0 and "perception" in cli.stdout and "tracking:" in cli.stdout, cli.stderr
 
 
+def test_counters_and_histograms_keep_counting_across_a_reload(tmp_path):
+    """Prometheus counters reset only at a restart: every SIGHUP reset them (3838 -> 76)."""
+    from mocapd.daemon.metrics import scrape
+
+    rig = FakeRig(fps=100)
+    svc = Service(write_cfg(tmp_path / "m.toml", metrics="true"), make_components(rig), Notifier(env={}))
+    out = {}
+
+    def one(m, name, **labels):
+        return sum(v for lb, v in m.get(name, []) if all(lb.get(k) == x for k, x in labels.items()))
+
+    def script():
+        try:
+            assert svc.started.wait(5)
+            assert wait_until(lambda: svc.pipeline.published > 30, 5)
+            first = svc.pipeline
+            out["before"] = scrape(svc.metrics_server.url)
+            kill(signal.SIGHUP)
+            assert wait_until(lambda: svc.reloads == 1 and svc.pipeline is not first, 5)
+            out["old_published"] = first.published
+            assert wait_until(lambda: svc.pipeline.published > 5, 5)
+            out["new_published_min"] = svc.pipeline.published
+            out["after"] = scrape(svc.metrics_server.url)
+        finally:
+            kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    try:
+        assert svc.run() == 0
+    finally:
+        t.join(10)
+    b, a = out["before"], out["after"]
+    pub_b, pub_a = one(b, "mocapd_poses_published_total"), one(a, "mocapd_poses_published_total")
+    assert pub_a >= out["old_published"] + out["new_published_min"] > pub_b
+    for name, labels in (("mocapd_e2e_latency_seconds_count", {}),
+                         ("mocapd_stage_latency_seconds_count", {"stage": "perception"}),
+                         ("mocapd_stage_latency_seconds_bucket", {"stage": "fitting", "le": "+Inf"}),
+                         ("mocapd_camera_frames_total", {"camera": "cam0"}),
+                         ("mocapd_sets_fused_total", {"views": "1"})):
+        assert one(a, name, **labels) > one(b, name, **labels) > 0, name
+
+
 def test_invalid_config_is_refused_at_start_naming_the_key(tmp_path):
     bad = write_cfg(tmp_path / "bad.toml", extra="\n[model]\nmin_presense = 0.4\n")
     with pytest.raises(ConfigError, match="model.min_presense"):
