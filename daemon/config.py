@@ -815,7 +815,66 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
                 probs.add(("outputs", i), str(e))
     _check_file_outputs(data, base, probs)
     _check_shared_links(data, base, probs)
+    _check_output_names(data, probs)
+    _check_tcp_ports(data, probs)
     return out
+
+
+def _check_output_names(data: dict, probs: _Problems) -> None:
+    """A name given twice (enabled outputs) is refused like a duplicate camera name: the second
+    was silently renamed (``out12``), so its stats, log lines and metrics went under a name no
+    one wrote. Outputs left unnamed keep their kind as name, numbered (``bvh``, ``bvh2``)."""
+    seen: dict[str, tuple[int, bool]] = {}
+    for i, raw in enumerate(_entries(data, "outputs")):
+        o = _valid(OutputConfig, raw)
+        if o is None or not o.enabled or o.kind == "recorder":
+            continue
+        name, named = o.sink_name, o.name is not None
+        if name in seen and (named or seen[name][1]):
+            k = seen[name][0]
+            probs.add(("outputs", i, "name") if named else ("outputs", i),
+                      f"duplicate output name {name!r} (also outputs[{k}]"
+                      f"{'' if seen[name][1] else ', unnamed ' + name})")
+        seen.setdefault(name, (i, named))
+
+
+_ANY_HOST = ("", "0.0.0.0", "::", "*")
+
+
+def _check_tcp_ports(data: dict, probs: _Problems) -> None:
+    """Two listeners of one daemon on one TCP port (websocket outputs, ``[metrics]``,
+    ``[preview]``) cannot both bind: the second failed only at run time (or, for metrics and
+    the page, ran without). Port 0 (any free port) never clashes; hosts clash when they are
+    the same or one is a wildcard."""
+    def host_of(h: str) -> str:
+        h = (h or "").strip().lower()
+        return "127.0.0.1" if h == "localhost" else h
+
+    seen: list[tuple[str, int, tuple, str]] = []  # (host, port, loc, what)
+    listeners: list[tuple[str, int, tuple, str]] = []
+    m, pv = _valid(MetricsConfig, data.get("metrics")), _valid(PreviewConfig, data.get("preview"))
+    for i, raw in enumerate(_entries(data, "outputs")):
+        o = _valid(OutputConfig, raw)
+        if o is not None and o.enabled and o.kind == "websocket":
+            port = 8479 if o.tcp_port is None else o.tcp_port
+            listeners.append((host_of(o.host), port, ("outputs", i, "tcp_port"), f"outputs[{i}] ({o.sink_name!r})"))
+    if m is not None and m.enabled:
+        listeners.append((host_of(m.host), m.port, ("metrics", "port"), "[metrics]"))
+    if pv is not None and pv.enabled:
+        listeners.append((host_of(pv.host), pv.port, ("preview", "port"), "[preview]"))
+    def order(n_item):  # in file order; listeners at their defaults (no line) first, so the
+        line = _line_for(n_item[1][2], probs._lines)  # problem is on the port someone wrote
+        return (line is not None, line or 0, n_item[0])
+
+    for _, (host, port, loc, what) in sorted(enumerate(listeners), key=order):
+        if port == 0:
+            continue
+        for h2, p2, _, what2 in seen:
+            if p2 == port and (h2 == host or h2 in _ANY_HOST or host in _ANY_HOST):
+                probs.add(loc, f"TCP port {port} is also the port of {what2}: {what} and {what2} cannot both "
+                               "listen on it (give one another port, or 0 for any free one)")
+                break
+        seen.append((host, port, loc, what))
 
 
 def _check_file_outputs(data: dict, base: Config, probs: _Problems) -> None:

@@ -517,3 +517,42 @@ def test_a_wrong_type_in_an_output_is_a_problem_not_a_crash(tmp_path, capsys, ke
     n = 5 + [k for k, v in lines.items() if v is not None].index(key)
     assert rc == 1 and f"{p}:{n}: {where}: " in out, out
     assert "Traceback" not in out and "TypeError" not in out
+
+
+def test_duplicate_output_names_are_refused_naming_the_line(tmp_path, capsys):
+    """A second output named like the first was silently renamed ``out12`` at run time."""
+    text = CAMERA + ('[[outputs]]\nkind = "websocket"\nname = "out1"\ntcp_port = 0\n'
+                     '[[outputs]]\nkind = "bvh"\nname = "out1"\npath = "a.bvh"\n')
+    ((line, k, msg),) = problems(write(tmp_path, text))
+    assert (line, k) == (10, "outputs[1].name") and "duplicate output name 'out1'" in msg and "outputs[0]" in msg
+    rc, out = check_config(capsys, tmp_path / "c.toml")
+    assert rc != 0 and f"{tmp_path / 'c.toml'}:10: outputs[1].name: duplicate output name" in out
+    # unnamed outputs of one kind are still numbered (bvh, bvh2); a disabled one does not count
+    load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "bvh"\npath = "a.bvh"\n'
+                      '[[outputs]]\nkind = "bvh"\npath = "b.bvh"\n'))
+    load_config(write(tmp_path, text.replace('name = "out1"\npath', 'name = "out1"\nenabled = false\npath')))
+    # a name that is another output's kind-name
+    ((_line, k, _msg),) = problems(write(tmp_path, CAMERA + '[[outputs]]\nkind = "bvh"\npath = "a.bvh"\n'
+                                         '[[outputs]]\nkind = "amass"\nname = "bvh"\npath = "b.npz"\n'))
+    assert k == "outputs[1].name"
+
+
+def test_two_listeners_on_one_tcp_port_are_refused(tmp_path):
+    ws = '[[outputs]]\nkind = "websocket"\nname = "{n}"\ntcp_port = {p}\n'
+    # two websocket outputs
+    ((line, k, msg),) = problems(write(tmp_path, CAMERA + ws.format(n="a", p=18002) + ws.format(n="b", p=18002)))
+    assert (line, k) == (11, "outputs[1].tcp_port") and "18002" in msg and "outputs[0] ('a')" in msg
+    # an output and [metrics] / [preview] (also at their defaults: 9478, 8478)
+    got = problems(write(tmp_path, CAMERA + ws.format(n="a", p=9478) + ws.format(n="b", p=8478)))
+    assert [(k, "[metrics]" in m, "[preview]" in m) for _, k, m in got] == [
+        ("outputs[0].tcp_port", True, False), ("outputs[1].tcp_port", False, True)]
+    ((_line, k, msg),) = problems(write(tmp_path, CAMERA + "[metrics]\nport = 8478\n"))
+    assert k == "metrics.port" and "[preview]" in msg
+    # a wildcard host clashes with any host; other hosts, port 0 and disabled endpoints do not
+    ((_line, k, _msg),) = problems(write(tmp_path, CAMERA + ws.format(n="a", p=18002)
+                                         + ws.format(n="b", p=18002) + 'host = "0.0.0.0"\n'))
+    assert k == "outputs[1].tcp_port"
+    load_config(write(tmp_path, CAMERA + ws.format(n="a", p=18002) + ws.format(n="b", p=18002)
+                      + 'host = "192.0.2.7"\n'))
+    load_config(write(tmp_path, CAMERA + ws.format(n="a", p=0) + ws.format(n="b", p=0) + "[metrics]\nport = 0\n"))
+    load_config(write(tmp_path, CAMERA + ws.format(n="a", p=9478) + "[metrics]\nenabled = false\n"))
