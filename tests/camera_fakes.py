@@ -8,6 +8,7 @@ replug, freeze, never open.
 from __future__ import annotations
 
 import datetime
+import os
 import time
 import types
 
@@ -23,8 +24,10 @@ class FakeV4L2Device:
         self.width, self.height, self.fps = width, height, fps
         self.plugged = True
         self.frozen = False      # read() keeps returning True with the same buffer
+        self.stalled = False     # no buffer comes: read() waits select()'s timeout, then fails
         self.generation = 0      # bumps on every unplug: open captures die
         self.opens = 0
+        self.handles = 0         # captures open on the device now (a reconnect needs it free)
         self.last = None         # (image, kernel time ms) of the newest buffer
         self.timestamps = True   # False: CAP_PROP_POS_MSEC stays 0 (a driver without buffer times)
 
@@ -56,6 +59,7 @@ class FakeV4L2World:
 
         monkeypatch.setattr(cv2_capture, "VideoCapture", self.capture_class())
         monkeypatch.setattr(cv2_capture, "device_present", self.present)
+        monkeypatch.delenv("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", raising=False)  # the driver sets it
         return self
 
     def capture_class(self):
@@ -66,18 +70,20 @@ class FakeV4L2World:
 
             def __init__(self, index, api=None, params=None):
                 self._dev = world.devices.get(index)
-                self._open = self._dev is not None and self._dev.plugged
+                # OpenCV's V4L2 backend takes no open parameters: it applies them through
+                # setProperty, which knows neither timeout, and VideoCapture stays closed
+                self._open = self._dev is not None and self._dev.plugged and not params
                 self.props: dict = {}
                 self.api, self.params = api, list(params or [])
                 world.last_capture = self
                 if self._open:
                     self._dev.opens += 1
+                    self._dev.handles += 1
                     self._gen = self._dev.generation
                     self._n = 0
                     self._next = time.monotonic()
-                timeout_ms = dict(zip(params[::2], params[1::2], strict=True)).get(
-                    cv2.CAP_PROP_READ_TIMEOUT_MSEC, 1000) if params else 1000
-                self._read_timeout = timeout_ms / 1000
+                # select()'s timeout: the environment's, in whole seconds (OpenCV: default 10)
+                self._read_timeout = float(os.environ.get("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", "10"))
 
             def isOpened(self):
                 return self._open
@@ -102,6 +108,9 @@ class FakeV4L2World:
                 if d.frozen and d.last is not None:   # a hung device: same buffer, same time
                     time.sleep(1.0 / d.fps)
                     return True, d.last[0].copy()
+                if d.stalled:  # no buffer comes: select() waits its timeout, the read fails
+                    time.sleep(self._read_timeout)
+                    return False, None
                 now = time.monotonic()
                 if self._next > now:
                     time.sleep(self._next - now)
@@ -115,6 +124,8 @@ class FakeV4L2World:
                 return True, img.copy()
 
             def release(self):
+                if self._open:
+                    self._dev.handles -= 1
                 self._open = False
 
         return FakeVideoCapture

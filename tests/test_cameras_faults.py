@@ -7,6 +7,7 @@ seam and the whole ``depthai`` module; the drivers above them run unchanged.
 from __future__ import annotations
 
 import logging
+import os
 import subprocess
 import sys
 import time
@@ -180,9 +181,10 @@ def test_v4l2_applies_format_size_rate_and_one_frame_buffer(v4l2_world):
     with open_camera(c) as cam:
         assert cam.read(1.0) is not None
     cap = v4l2_world.last_capture
-    assert cap.api == cv2.CAP_V4L2
-    params = dict(zip(cap.params[::2], cap.params[1::2], strict=True))
-    assert params[cv2.CAP_PROP_READ_TIMEOUT_MSEC] == 700
+    # no open parameters (OpenCV's V4L2 backend refuses any, and the capture stays closed);
+    # the read timeout is select()'s, from the environment, in whole seconds
+    assert cap.api == cv2.CAP_V4L2 and cap.params == []
+    assert os.environ["OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT"] == "1"
     p = cap.props
     assert p[cv2.CAP_PROP_FOURCC] == cv2.VideoWriter_fourcc(*"MJPG")
     assert (p[cv2.CAP_PROP_FRAME_WIDTH], p[cv2.CAP_PROP_FRAME_HEIGHT], p[cv2.CAP_PROP_FPS]) == (800, 600, 25)
@@ -202,3 +204,28 @@ def test_kernel_timestamp_conversion_and_backoff():
     assert delays == [0.05, 0.1, 0.2, 0.3, 0.3, 0.3]
     b.reset()
     assert b.next_delay() == 0.05
+
+
+def test_a_stalled_webcam_frees_the_device_for_the_reconnect(v4l2_world):
+    """A UVC device that stops sending buffers: the read waits in select() (10 s by
+    OpenCV's default) and the grabber thread could not be joined, so the old capture stayed
+    open and every reconnect found the device busy (audit). The select timeout now follows
+    read_timeout_s, and the grabber releases its own capture when its read returns."""
+    d = v4l2_world.add(0)
+    with open_camera(cfg(read_timeout_s=0.5)) as cam:
+        assert cam.read(1.0) is not None and d.handles == 1
+        d.stalled = True
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 3.0 and d.opens < 2:
+            cam.read(0.2)
+        d.stalled = False
+        assert d.opens >= 2  # reconnected within ~2 select timeouts, not 10 s
+        f = None
+        t0 = time.monotonic()
+        while f is None and time.monotonic() - t0 < 3.0:
+            f = cam.read(0.5)
+        assert f is not None and d.handles == 1  # the stalled capture was released
+    t0 = time.monotonic()
+    while d.handles and time.monotonic() - t0 < 2.0:
+        time.sleep(0.05)
+    assert d.handles == 0

@@ -7,6 +7,8 @@ API directly.
 
 from __future__ import annotations
 
+import math
+import os
 import re
 import sys
 import time
@@ -77,8 +79,17 @@ def device_present(device: str | int) -> bool:
     return device_node(device).exists()
 
 
+#: OpenCV's V4L2 read timeout (whole seconds, default 10): how long a read waits in select()
+V4L_SELECT_TIMEOUT_ENV = "OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT"
+
+
+def select_timeout_s(read_timeout_s: float) -> int:
+    """The V4L2 select() timeout for a camera's ``read_timeout_s`` (whole seconds, ≥ 1)."""
+    return max(1, math.ceil(read_timeout_s))
+
+
 def open_device(device: str | int, *, width: int, height: int, fps: float, fourcc: str,
-                read_timeout_s: float, open_timeout_s: float) -> Capture:
+                read_timeout_s: float) -> Capture:
     """Open a V4L2 device (index or path such as ``/dev/v4l/by-id/...``) with MJPG
     (or ``fourcc``), the requested size and rate, and a one-frame buffer.
 
@@ -89,10 +100,13 @@ def open_device(device: str | int, *, width: int, height: int, fps: float, fourc
     if not device_present(device):
         # checked before OpenCV, which would print a warning on every reconnect attempt
         raise DeviceNotAvailable(f"{what}: no such device ({device_node(device)})")
-    params = [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, int(open_timeout_s * 1000),
-              cv2.CAP_PROP_READ_TIMEOUT_MSEC, int(read_timeout_s * 1000)]
+    # OpenCV's open/read timeout parameters are FFmpeg's only: the V4L2 backend refuses
+    # any open parameter (applyParametersFallback: "invalid or unsupported parameter"), so
+    # the capture would never open. Its read timeout is select()'s, from the environment
+    # (read once per process: the first camera's, unless the user's environment sets it)
+    os.environ.setdefault(V4L_SELECT_TIMEOUT_ENV, str(select_timeout_s(read_timeout_s)))
     try:
-        cap = VideoCapture(device, cv2.CAP_V4L2, params)
+        cap = VideoCapture(device, cv2.CAP_V4L2)
     except cv2.error as e:
         raise DeviceNotAvailable(f"{what}: {e}") from e
     if not cap.isOpened():

@@ -46,20 +46,26 @@ class _Grabber:
 
     def _run(self) -> None:
         n = 0
-        while not self.stop.is_set():
-            try:
-                img, dev_ms, t_ns = self.cap.read()
-            except DeviceIOError as e:
+        try:
+            while not self.stop.is_set():
+                try:
+                    img, dev_ms, t_ns = self.cap.read()
+                except DeviceIOError as e:
+                    with self.cond:
+                        self.error = str(e)
+                        self.cond.notify_all()
+                    return
+                n += 1
+                raw = RawFrame(img, device_ms_to_monotonic_ns(dev_ms, t_ns), dev_ms, None,
+                               {"device_ts_ms": dev_ms, "grab_index": n})
                 with self.cond:
-                    self.error = str(e)
+                    self.latest = raw
                     self.cond.notify_all()
-                return
-            n += 1
-            raw = RawFrame(img, device_ms_to_monotonic_ns(dev_ms, t_ns), dev_ms, None,
-                           {"device_ts_ms": dev_ms, "grab_index": n})
-            with self.cond:
-                self.latest = raw
-                self.cond.notify_all()
+        finally:
+            # the thread that reads releases: a read hung in select() (a frozen UVC device)
+            # returns within the select timeout, and the device is free for a reconnect at
+            # once, whether or not shutdown() waited that long
+            self.cap.release()
 
     def take(self, timeout: float) -> RawFrame | None:
         with self.cond:
@@ -72,13 +78,10 @@ class _Grabber:
             return None
 
     def shutdown(self, join_s: float) -> bool:
-        """Stop the thread; release the capture once it has stopped. False = thread hung."""
+        """Stop the thread (it releases the capture as it ends). False = still in a read."""
         self.stop.set()
         self.thread.join(join_s)
-        if self.thread.is_alive():
-            return False
-        self.cap.release()
-        return True
+        return not self.thread.is_alive()
 
 
 class V4L2Camera(CameraSource):
@@ -93,8 +96,7 @@ class V4L2Camera(CameraSource):
     def _open_internal(self) -> None:
         c = self.cfg
         cap = cv2_capture.open_device(0 if c.device is None else c.device, width=c.width, height=c.height,
-                                      fps=c.fps, fourcc=c.fourcc, read_timeout_s=c.read_timeout_s,
-                                      open_timeout_s=c.open_timeout_s)
+                                      fps=c.fps, fourcc=c.fourcc, read_timeout_s=c.read_timeout_s)
         self._grabber = _Grabber(cap, self.name)
 
     def _read_internal(self, timeout: float) -> RawFrame | None:
@@ -104,6 +106,6 @@ class V4L2Camera(CameraSource):
 
     def _close_internal(self) -> None:
         g, self._grabber = self._grabber, None
-        if g is not None and not g.shutdown(self.cfg.read_timeout_s + 0.5):
-            log.warning("camera %s: grabber thread did not stop (driver hung); capture left to the OS",
-                        self.name)
+        if g is not None and not g.shutdown(cv2_capture.select_timeout_s(self.cfg.read_timeout_s) + 0.5):
+            log.warning("camera %s: grabber thread did not stop (driver hung); it releases the "
+                        "capture when its read returns", self.name)  # fmt: skip
