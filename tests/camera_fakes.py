@@ -145,6 +145,8 @@ class FakeOakWorld:
         self.dist = [-0.1, 0.02, 0.001, -0.001, 0.003] + [0.0] * 9
         self.depth_mm = 1500
         self.loss_error = "xlink"      # what reading a lost device raises: "xlink" or "queue_closed"
+        self.platform = "RVC2"         # "RVC4" (OAK4): no alignment on StereoDepth, an ImageAlign node
+        self.lens = "Perspective"      # the calibrated lens model of CAM_A ("Fisheye": 4 coefficients)
 
     def unplug(self):
         self.plugged = False
@@ -171,6 +173,17 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
         CAM_A, CAM_B, CAM_C = "CAM_A", "CAM_B", "CAM_C"
 
     dai.CameraBoardSocket = CameraBoardSocket
+
+    class Platform:
+        RVC2, RVC3, RVC4 = "RVC2", "RVC3", "RVC4"
+
+    dai.Platform = Platform
+
+    class CameraModel:
+        Perspective, Fisheye, Equirectangular, RadialDivision = (
+            "Perspective", "Fisheye", "Equirectangular", "RadialDivision")
+
+    dai.CameraModel = CameraModel
 
     class _Type:
         BGR888i, BGR888p, NV12, RAW16 = "BGR888i", "BGR888p", "NV12", "RAW16"
@@ -221,7 +234,10 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
             return K.tolist()
 
         def getDistortionCoefficients(self, socket):
-            return list(world.dist)
+            return list(world.dist[:4]) if world.lens == "Fisheye" else list(world.dist)
+
+        def getDistortionModel(self, cameraId):
+            return getattr(CameraModel, world.lens)
 
     class DeviceInfo:
         def __init__(self, name="", device_id=""):
@@ -250,6 +266,9 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
 
         def readCalibration(self):
             return CalibrationHandler()
+
+        def getPlatform(self):
+            return getattr(Platform, world.platform)
 
         def getDeviceId(self):
             return world.mxid
@@ -282,9 +301,20 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
     dai.MessageQueue = MessageQueue
 
     class Output:
-        def __init__(self, pipeline, kind, size, typ, fps):
-            self.pipeline, self.kind, self.size, self.type, self.fps = pipeline, kind, size, typ, fps
+        def __init__(self, pipeline, kind, size, typ, fps, undistorted=None):
+            self.pipeline, self.kind, self._size, self.type, self.fps = pipeline, kind, size, typ, fps
+            self.undistorted = undistorted
             self.queue = None
+            self.size_from = None  # an aligned depth output: the size of what it is aligned to
+
+        @property
+        def size(self):
+            src = self.size_from.linked if self.size_from is not None else None
+            return src.size if src is not None else self._size
+
+        @size.setter
+        def size(self, v):
+            self._size = v
 
         def createOutputQueue(self, maxSize=16, blocking=False):
             self.queue = MessageQueue(maxSize, blocking, lambda **kw: self.pipeline._produce(self, **kw))
@@ -307,7 +337,8 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
             return self
 
         def requestOutput(self, size, type=None, resizeMode=None, fps=None, enableUndistortion=None):
-            o = Output(self.pipeline, "color" if self.socket in (None, "CAM_A") else "mono", size, type, fps)
+            o = Output(self.pipeline, "color" if self.socket in (None, "CAM_A") else "mono", size, type, fps,
+                       enableUndistortion)
             self.outputs.append(o)
             return o
 
@@ -321,10 +352,15 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
             self.out_size = None
             self.left = _Input()
             self.right = _Input()
+            self.inputAlignTo = _Input()
             self.depth = Output(pipeline, "depth", None, "RAW16", None)
+            self.depth.size_from = self.inputAlignTo
 
         def build(self, left, right, presetMode=None):
             self.left.linked, self.right.linked = left, right
+            self.depth.size = left.size
+            if world.platform == "RVC4":  # the output stays at the stereo size: nothing aligns on-node
+                self.depth.size_from = None
             return self
 
         def setDepthAlign(self, socket):
@@ -334,7 +370,16 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
             self.out_size = (w, h)
             self.depth.size = (w, h)
 
-    node = types.SimpleNamespace(Camera=Camera, StereoDepth=StereoDepth)
+    class ImageAlign:
+        def __init__(self, pipeline):
+            if world.platform != "RVC4":
+                raise RuntimeError("ImageAlign runs on RVC4 here")
+            self.input = _Input()
+            self.inputAlignTo = _Input()
+            self.outputAligned = Output(pipeline, "depth", None, "RAW16", None)
+            self.outputAligned.size_from = self.inputAlignTo
+
+    node = types.SimpleNamespace(Camera=Camera, StereoDepth=StereoDepth, ImageAlign=ImageAlign)
     dai.node = node
 
     class Pipeline:

@@ -25,7 +25,13 @@ def oak(monkeypatch):
     return world
 
 
-def test_oak_pipeline_shape_calibration_depth_and_clock(oak):
+@pytest.mark.parametrize("platform", ["RVC2", "RVC4"])
+def test_oak_pipeline_shape_calibration_depth_and_clock(oak, platform):
+    """Depth aligned to the colour output itself, as Luxonis' v3 depth-align example does it
+    (RVC2: colour → stereo.inputAlignTo; RVC4: an ImageAlign node), the colour output
+    undistorted on the device so that the aligned depth matches it (before: setDepthAlign to
+    the socket and setOutputSize, which RVC4 does not support, on a distorted image)."""
+    oak.platform = platform
     oak.clock_offset = datetime.timedelta(seconds=250.0)       # depthai's clock is not ours
     cfg = CameraConfig(name="oak", kind="oak", width=320, height=240, fps=40, depth=True)
     with open_camera(cfg) as cam:
@@ -34,17 +40,22 @@ def test_oak_pipeline_shape_calibration_depth_and_clock(oak):
     p = oak.last_pipeline
     colour = [n for n in p.nodes if type(n).__name__ == "Camera" and n.socket == "CAM_A"][0]
     out = colour.outputs[0]
-    assert out.size == (320, 240) and out.type == "BGR888i" and out.fps == 40
+    assert out.size == (320, 240) and out.type == "BGR888i" and out.fps == 40 and out.undistorted is True
     assert out.queue.blocking is False and out.queue.maxSize <= 4
     stereo = [n for n in p.nodes if type(n).__name__ == "StereoDepth"][0]
-    assert stereo.align == "CAM_A" and stereo.out_size == (320, 240)
+    aligns = [n for n in p.nodes if type(n).__name__ == "ImageAlign"]
+    if platform == "RVC4":
+        assert len(aligns) == 1 and aligns[0].inputAlignTo.linked is out
+        assert aligns[0].input.linked is stereo.depth and aligns[0].outputAligned.queue is not None
+    else:
+        assert not aligns and stereo.inputAlignTo.linked is out and stereo.depth.queue is not None
     assert {n.socket for n in p.nodes if type(n).__name__ == "Camera"} == {"CAM_A", "CAM_B", "CAM_C"}
     assert len(frames) == 5
     f = frames[-1]
-    # intrinsics from the device EEPROM, at the requested output size
+    # intrinsics from the device EEPROM, at the requested output size; the image is undistorted
     K = f.camera_model.K
     assert np.allclose(K[0], np.array(oak.K[0]) * 2) and np.allclose(K[1], np.array(oak.K[1]) * 2)
-    assert np.allclose(f.camera_model.dist[:5], oak.dist[:5]) and f.camera_model.size_wh == (320, 240)
+    assert np.all(f.camera_model.dist == 0) and f.camera_model.size_wh == (320, 240)
     # stereo depth aligned to colour, in metres
     assert f.depth_m is not None and f.depth_m.shape == (240, 320)
     assert np.allclose(f.depth_m, oak.depth_mm / 1000)
@@ -58,6 +69,17 @@ def test_oak_without_depth_and_unknown_device(oak):
         f = cam.read(1.0)
         assert f is not None and f.depth_m is None
         assert [type(n).__name__ for n in oak.last_pipeline.nodes] == ["Camera"]
+        # a perspective lens without depth: the raw image with the device's own distortion
+        assert not oak.last_pipeline.nodes[0].outputs[0].undistorted
+        assert np.allclose(f.camera_model.dist[:5], oak.dist[:5])
+    # a fisheye lens: its 4 coefficients would be read as k1 k2 p1 p2 by the pinhole model,
+    # so the output is undistorted on the device instead
+    oak.lens = "Fisheye"
+    with open_camera(CameraConfig(name="o", kind="oak", width=160, height=120)) as cam:
+        f = cam.read(1.0)
+        assert oak.last_pipeline.nodes[0].outputs[0].undistorted is True
+        assert np.all(f.camera_model.dist == 0)
+    oak.lens = "Perspective"
     from mocapd.daemon.errors import DeviceNotAvailable
 
     cam = open_camera(CameraConfig(name="o", kind="oak", device="1844301011B546F500", open_timeout_s=0.1))
@@ -213,13 +235,14 @@ def test_fake_depthai_has_the_real_v3_shape():
             obj = getattr(obj, part)
     for cls, methods in {
         dai.node.Camera: ["build", "requestOutput"],
-        dai.node.StereoDepth: ["build", "setDepthAlign", "setOutputSize"],
-        dai.Node.Output: ["createOutputQueue"],
+        dai.node.StereoDepth: ["build", "inputAlignTo", "depth"],
+        dai.node.ImageAlign: ["input", "inputAlignTo", "outputAligned"],
+        dai.Node.Output: ["createOutputQueue", "link"],
         dai.MessageQueue: ["tryGet", "get"],
         dai.ImgFrame: ["getCvFrame", "getFrame", "getTimestamp", "getSequenceNum"],
-        dai.Device: ["readCalibration", "getAllAvailableDevices", "close"],
+        dai.Device: ["readCalibration", "getAllAvailableDevices", "close", "getPlatform"],
         dai.DeviceInfo: ["getDeviceId"],
-        dai.CalibrationHandler: ["getCameraIntrinsics", "getDistortionCoefficients"],
+        dai.CalibrationHandler: ["getCameraIntrinsics", "getDistortionCoefficients", "getDistortionModel"],
         dai.Pipeline: ["create", "start", "stop"],
     }.items():
         for m in methods:

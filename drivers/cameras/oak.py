@@ -8,10 +8,18 @@ fake ``depthai`` module with the v3 shape in ``sys.modules``). The pipeline:
   queue (``createOutputQueue(maxSize=2, blocking=False)``, read with
   ``tryGet`` and a bounded ``get(timeout)``);
 - with ``depth = true``: two ``Camera`` nodes on ``CAM_B`` / ``CAM_C`` into a
-  ``StereoDepth`` aligned to ``CAM_A`` at the colour size; each colour frame
+  ``StereoDepth`` whose depth is aligned to the colour output itself (Luxonis' v3
+  pattern: on RVC2 the colour output links to ``stereo.inputAlignTo``; on RVC4, which has
+  no on-node alignment, an ``ImageAlign`` node takes the depth and aligns it to the colour
+  output); stereo depth comes out undistorted, so it matches an undistorted colour image
+  (see the calibration below). Each colour frame
   carries the nearest depth frame (uint16 mm → ``Frame.depth_m`` float32 m);
 - intrinsics and distortion from ``device.readCalibration()`` at the output
-  size (used unless the rig calibration gives this camera);
+  size (used unless the rig calibration gives this camera). Without a rig calibration,
+  the output is undistorted on the device with depth, or for a lens calibrated as other
+  than ``Perspective`` (fisheye: the pinhole model would misread its four coefficients),
+  and reported with zero distortion and the device's camera matrix at the output size
+  (depthai's undistortion is taken to keep the camera matrix: not checked on a device);
 - ``ImgFrame.getTimestamp()`` is on depthai's host clock (``dai.Clock``);
   the offset to ``time.monotonic_ns()`` is measured at start-up, so frame
   times are host monotonic ns;
@@ -95,34 +103,51 @@ class OakCamera(CameraSource):
     def _build(self, dai) -> None:
         c = self.cfg
         size = (c.width, c.height)
+        calib = self._device.readCalibration() if self._given_model is None else None
+        # an undistorted colour output: needed for aligned depth, and for a lens the pinhole
+        # model cannot describe. With the rig's own calibration the image stays raw (that
+        # calibration describes it; aligned depth is then off by the lens distortion)
+        undistort = calib is not None and (
+            bool(c.depth)
+            or calib.getDistortionModel(dai.CameraBoardSocket.CAM_A) != dai.CameraModel.Perspective
+        )
         p = self._pipeline = dai.Pipeline(self._device)
         cam = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_A)
-        self._q_color = cam.requestOutput(size, dai.ImgFrame.Type.BGR888i, fps=c.fps).createOutputQueue(
-            maxSize=2, blocking=False)
+        colour = cam.requestOutput(size, dai.ImgFrame.Type.BGR888i, fps=c.fps, enableUndistortion=undistort)
+        self._q_color = colour.createOutputQueue(maxSize=2, blocking=False)
         self._q_depth = None
         if c.depth:
             left = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_B)
             right = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_C)
             stereo = p.create(dai.node.StereoDepth).build(
                 left.requestOutput(STEREO_SIZE, fps=c.fps), right.requestOutput(STEREO_SIZE, fps=c.fps))
-            stereo.setDepthAlign(dai.CameraBoardSocket.CAM_A)
-            stereo.setOutputSize(c.width, c.height)
-            self._q_depth = stereo.depth.createOutputQueue(maxSize=4, blocking=False)
-        if self._given_model is None:
-            self._device_model = self._read_model(self._device.readCalibration(), dai)
+            if self._device.getPlatform() == dai.Platform.RVC4:
+                align = p.create(dai.node.ImageAlign)
+                stereo.depth.link(align.input)
+                colour.link(align.inputAlignTo)
+                depth_out = align.outputAligned
+            else:
+                colour.link(stereo.inputAlignTo)
+                depth_out = stereo.depth
+            self._q_depth = depth_out.createOutputQueue(maxSize=4, blocking=False)
+        if calib is not None:
+            self._device_model = self._read_model(calib, dai, undistorted=undistort)
         p.start()
         self.builds += 1
         self._offset_ns = time.monotonic_ns() - timedelta_to_ns(dai.Clock.now())
         self._depth_buf.clear()
 
-    def _read_model(self, calib, dai):
+    def _read_model(self, calib, dai, undistorted: bool = False):
         from mocapd.calibration.camera import CameraModel
 
         c = self.cfg
         K = np.asarray(calib.getCameraIntrinsics(dai.CameraBoardSocket.CAM_A, c.width, c.height), float)
-        dist = np.asarray(calib.getDistortionCoefficients(dai.CameraBoardSocket.CAM_A), float).ravel()
-        if dist.size not in (4, 5, 8, 12, 14):
-            dist = np.resize(dist, 14) if dist.size > 14 else np.concatenate([dist, np.zeros(14 - dist.size)])
+        if undistorted:
+            dist = np.zeros(5)
+        else:
+            dist = np.asarray(calib.getDistortionCoefficients(dai.CameraBoardSocket.CAM_A), float).ravel()
+            if dist.size not in (4, 5, 8, 12, 14):
+                dist = np.resize(dist, 14) if dist.size > 14 else np.concatenate([dist, np.zeros(14 - dist.size)])
         if c.rotate:
             log.warning("camera %s: rotate=%d with the device calibration; give a rig calibration for "
                         "the rotated image", self.name, c.rotate)
