@@ -99,6 +99,22 @@ def test_oak_device_loss_rebuilds_pipeline(oak_world, caplog, loss):
     assert len(warnings_of(caplog, "recovered")) == 1
 
 
+def test_oak_first_frame_of_a_rebuilt_pipeline_is_not_stale(oak_world):
+    """A rebuilt pipeline numbers its frames from 0 again: after a loss right after the
+    first frame (also number 0), the new pipeline's first frame equalled the last one
+    before the loss and was dropped as stale (audit)."""
+    with open_camera(cfg("oak")) as cam:
+        first = read_frames(cam, 1)
+        assert first[0].meta["device_seq"] == 0
+        oak_world.unplug()
+        t_end = time.monotonic() + 0.5
+        while time.monotonic() < t_end:
+            cam.read(0.05)
+        oak_world.replug()
+        again = read_frames(cam, 1, timeout_s=3.0)
+        assert cam.builds >= 2 and again[0].meta["device_seq"] == 0
+
+
 # ------------------------------------------------------------------ never opens
 @pytest.mark.parametrize("kind", ["v4l2", "oak"])
 def test_never_opening_camera_bounded_wait_clear_error(kind, v4l2_world, oak_world):

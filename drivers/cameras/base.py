@@ -55,7 +55,7 @@ class RawFrame(NamedTuple):
 
     image_bgr: np.ndarray
     timestamp_ns: int
-    device_ts: float | int | None = None
+    device_ts: float | int | tuple | None = None
     depth_m: np.ndarray | None = None
     meta: dict | None = None
 

@@ -176,7 +176,9 @@ class OakCamera(CameraSource):
             import cv2
 
             depth = cv2.resize(depth, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST)
-        return RawFrame(np.ascontiguousarray(img), ts_ns, seq, depth, meta)
+        # stale check on (pipeline build, sequence number): the number restarts at 0 with
+        # each rebuilt pipeline, where a bare number could equal the last one before the loss
+        return RawFrame(np.ascontiguousarray(img), ts_ns, (self.builds, seq), depth, meta)
 
     @staticmethod
     def _newest(q):
