@@ -49,6 +49,7 @@ from mocapd.fitting.types import HALPE_BONES, SMPL_PARENTS
 log = logging.getLogger(__name__)
 STATIC = Path(__file__).resolve().parent / "static"
 MATCH_WAIT_S = 1.0  # a view waits at most this long for its pose, then goes out with the newest
+CLOSE_TIMEOUT_S = 1.0  # a page's closing handshake (a stalled one is dropped after it)
 MATCH_TOL_NS = 8_000_000  # a pose within 8 ms of a frame's capture time was fitted from it (< 1/2 frame at 60 fps)
 
 
@@ -78,12 +79,13 @@ def page_origins(host: str, port: int) -> list:
 class _Client:
     """One page connection: a latest-value slot per stream and a wake-up event."""
 
-    __slots__ = ("ws", "slots", "event")
+    __slots__ = ("ws", "slots", "event", "sending")
 
     def __init__(self, ws):
         self.ws = ws
         self.slots: dict[str, str] = {}
         self.event = asyncio.Event()
+        self.sending = False  # a send is waiting for the page to read (a stalled page: for ever)
 
     def offer(self, key: str, msg: str) -> None:
         self.slots[key] = msg  # replaces a value the client has not taken yet
@@ -142,14 +144,20 @@ class PreviewServer:
         log.info("preview at %s", self.url)
         return self
 
-    def stop(self) -> None:
+    def stop(self, timeout: float = 6.0) -> bool:
+        """Stop serving; wait at most ``timeout`` seconds in all (0: only ask, the daemon's
+        shutdown asks first and waits later, inside its budget). True when both threads ended.
+        A page that stopped reading (a stalled client) does not hold the loop longer than the
+        close timeout; the threads are daemon threads, so one left running never holds up exit."""
         self._stop.set()
         self._wake.set()
         if self._shutdown_event is not None:
             self._in_loop(self._shutdown_event.set)
+        end = time.monotonic() + max(timeout, 0.0)
         for t in (self._encoder, self._thread):
             if t:
-                t.join(timeout=3)
+                t.join(timeout=max(end - time.monotonic(), 0.0))
+        return not any(t is not None and t.is_alive() for t in (self._encoder, self._thread))
 
     def __enter__(self):
         return self.start()
@@ -219,11 +227,17 @@ class PreviewServer:
         # bind; until then only clients without an Origin header get in, never a browser page)
         origins: list = [None]
         async with serve(self._handler, self.host, self.port, process_request=self._http,
-                         max_size=2**16, compression=None, origins=origins) as server:
+                         max_size=2**16, compression=None, origins=origins,
+                         close_timeout=CLOSE_TIMEOUT_S) as server:
             self.port = server.sockets[0].getsockname()[1]
             origins[:] = page_origins(self.host, self.port)
             self._ready.set()
             await self._shutdown_event.wait()
+            # a page that stopped reading holds its send (and so its closing handshake) for
+            # ever: drop it now, so the shutdown stays within the daemon's limit
+            for c in list(self._clients):
+                if c.sending and (tr := getattr(c.ws, "transport", None)) is not None:
+                    tr.abort()
 
     def _http(self, connection, request):
         from websockets.datastructures import Headers
@@ -282,7 +296,9 @@ class PreviewServer:
                 client.event.clear()
                 slots, client.slots = client.slots, {}
                 for msg in slots.values():
+                    client.sending = True
                     await client.ws.send(msg)
+                    client.sending = False
         except Exception:  # noqa: BLE001 - connection closed
             return
 

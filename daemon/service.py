@@ -346,6 +346,13 @@ class Service:
             log.error("preview: cannot start: %s", e)
             self.preview = None
 
+    def _stop_preview(self, timeout: float) -> bool:
+        try:
+            return self.preview.stop(timeout=timeout) is not False
+        except Exception as e:
+            log.debug("preview stop: %s", e)
+            return True
+
     def main_loop(self) -> None:
         self.started.set()
         wd = self.notify.watchdog_interval_s
@@ -460,6 +467,9 @@ class Service:
         log.info("shutting down%s", " (forced)" if self.force_exit else "")
         self.notify.stopping()
         t0 = time.monotonic()
+        budget = self.cfg.daemon.shutdown_timeout_s if self.cfg else 5.0
+        if self.preview is not None:  # asked to stop now, waited for below, within the budget
+            self._stop_preview(0.0)   # (its two 3 s joins came after the budget: 5 s took 5.7 s)
         ok = self._teardown_pipeline(force=self.force_exit)
         if self.metrics_server is not None:
             self.metrics_server.close()
@@ -468,10 +478,8 @@ class Service:
             self.control.stop()
             self.control = None
         if self.preview is not None:
-            try:
-                self.preview.stop()
-            except Exception as e:
-                log.debug("preview stop: %s", e)
+            if not self._stop_preview(max(t0 + budget - time.monotonic(), 0.05)):
+                log.warning("preview did not stop within the shutdown limit (left behind)")
             self.preview = None
         self.notify.close()
         log.info("stopped in %.2f s%s", time.monotonic() - t0, "" if ok else " (not everything finished in time)")

@@ -362,3 +362,36 @@ def test_serve_for_cli_prints_the_url_and_says_when_the_port_is_taken(capsys):
     assert f"preview: {s.url}" in out and "preview not available" in out
     with serve_for_cli(PreviewConfig(), enabled=False) as off:
         assert off is None
+
+
+def test_stop_is_bounded_with_pages_that_stopped_reading():
+    """A page that stops reading holds its send for ever: SIGTERM overran the daemon's
+    shutdown limit by the preview's joins. Stalled pages are dropped at stop, and stop waits
+    at most its timeout."""
+    import socket
+
+    s = PreviewServer(port=0, jpeg_fps=30, jpeg_width=640).start()
+    stalled = []
+    try:
+        for _ in range(2):
+            c = socket.socket()
+            c.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+            c.connect(("127.0.0.1", s.port))
+            c.sendall(b"GET /ws HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                      b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")
+            stalled.append(c)  # never read again
+        rng = np.random.default_rng(0)
+        end = time.monotonic() + 4.0
+        while time.monotonic() < end and not (len(s._clients) == 2 and all(c.sending for c in list(s._clients))):
+            img = rng.integers(0, 255, (480, 640, 3), dtype=np.uint8)  # noise: big JPEGs
+            s.publish_view(Frame("cam0", img, time.monotonic_ns(), camera_model=CAM))
+            s.publish_pose(pose())
+            time.sleep(0.02)
+        assert s._clients and all(c.sending for c in list(s._clients))  # their sends are stuck
+        t0 = time.monotonic()
+        assert s.stop(timeout=3.0) is True
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        s.stop(timeout=0)
+        for c in stalled:
+            c.close()
