@@ -93,6 +93,15 @@ class _RegistryProxy:
             yield from p.metrics.registry.collect()
 
 
+def _hardware_outputs(cfg) -> list[str]:
+    """The enabled hardware outputs of a config, by name (or kind)."""
+    from mocapd.daemon.config import HARDWARE_KINDS
+
+    if cfg is None:
+        return []
+    return [o.name or o.kind for o in cfg.outputs if o.enabled and o.kind in HARDWARE_KINDS]
+
+
 class _PipelineProxy:
     """What the control socket talks to: always the current pipeline (reloads replace it)."""
 
@@ -318,6 +327,12 @@ class Service:
         except ControlRefused:
             raise
         except MocapError as e:  # e-stop by SIGUSR1 still works
+            hw = _hardware_outputs(self.cfg)
+            if hw:  # actuators that `mocapd estop` cannot stop: not started
+                raise ControlRefused(
+                    f"control socket: {e}; this config drives hardware ({', '.join(hw)}), which "
+                    "`mocapd estop` must be able to stop: refusing to start (set MOCAPD_RUNTIME_DIR "
+                    "to a folder this user owns)") from e
             log.error("control socket: %s (mocapd estop will not reach this daemon)", e)
 
     def clear_estop(self) -> None:
@@ -426,6 +441,13 @@ class Service:
             self.reload_failures += 1
             log.error("reload refused, keeping the running config:\n%s", e)
             self.notify.status(f"reload refused: {str(e).splitlines()[0]}")
+            return False
+        hw = _hardware_outputs(new)
+        if hw and self.control is None:
+            self.reload_failures += 1
+            log.error("reload refused, keeping the running config: it adds hardware (%s), and this "
+                      "daemon serves no control socket (`mocapd estop` could not stop it)", ", ".join(hw))
+            self.notify.status("reload refused: hardware without a control socket")
             return False
         log.info("reloading config %s", new.source)
         for sec in ("metrics", "preview"):

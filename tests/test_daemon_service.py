@@ -760,3 +760,45 @@ def test_status_says_a_clear_at_once_and_a_refused_reload_stays_up_and_pings_sur
     assert after_bad and after_bad[0].startswith("STATUS=reload refused") and len(after_bad) == 1
     pings = [ts for ts, m in lis.msgs if "WATCHDOG=1" in m and ts > marks["clear"] and ts < marks["bad"]]
     assert len(pings) >= 4 and max(np.diff(pings)) < 0.4  # never a gap at systemd's limit
+
+
+def test_hardware_without_a_control_socket_is_refused(tmp_path, monkeypatch, caplog):
+    """A control socket that cannot be served (here: a path over the AF_UNIX limit) left a
+    daemon driving actuators that `mocapd estop` could not reach, with one log line. With a
+    hardware output it now refuses to start; without one it runs (SIGUSR1 still stops it)."""
+    from mocapd.daemon.control import ControlRefused
+
+    deep = tmp_path / ("d" * 60) / ("e" * 60)
+    monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(deep))
+    hw = ('\n[[outputs]]\nkind = "maestro"\nname = "arm"\nport = "loop://"\n'
+          '[[outputs.channels]]\nname = "e"\nindex = 0\njoint = "l_elbow"\nangle = "euler_y"\n'
+          'unit = "us"\noffset = 1500.0\nneutral = 1500.0\nmin = 1000.0\nmax = 2000.0\nmax_speed = 1500.0\n')
+    rig = FakeRig(fps=100)
+    svc = Service(write_cfg(tmp_path / "hw.toml", extra=hw), make_components(rig), Notifier(env={}))
+    guard = threading.Timer(10.0, kill, (signal.SIGTERM,))  # a daemon that starts after all ends
+    guard.start()
+    try:
+        with pytest.raises(ControlRefused, match=r"drives hardware \(arm\).*refusing to start"):
+            svc.run()
+    finally:
+        guard.cancel()
+        svc.should_exit = True
+    assert svc.pipeline is None and not rig.opens
+    # no hardware: the daemon runs without the socket, and a SIGHUP that adds hardware is refused
+    rig2 = FakeRig(fps=100)
+    cfg = write_cfg(tmp_path / "plain.toml")
+    svc2 = Service(cfg, make_components(rig2), Notifier(env={}))
+    seen = {}
+
+    def script():
+        try:
+            assert svc2.started.wait(5) and svc2.control is None
+            assert wait_until(lambda: svc2.pipeline is not None and svc2.pipeline.published > 3, 5)
+            seen["ran"] = True
+            seen["reload"] = _refused_reload_runs_on(svc2, cfg, hw)
+        finally:
+            kill(signal.SIGTERM)
+
+    _run_with(svc2, script, caplog)
+    assert seen == {"ran": True, "reload": True}
+    assert any("adds hardware (arm)" in r.getMessage() for r in caplog.records)
