@@ -268,22 +268,38 @@ def output_stem(path) -> str:
 
 def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None, fps: float) -> dict[str, str]:
     """Refined MCAP copy (when there is a recording), AMASS npz and BVH; returns their paths."""
-    from mocapd.drivers.outputs.amass import AmassWriter
+    from mocapd.drivers.outputs.amass import AmassWriter, journal_of
     from mocapd.drivers.outputs.bvh import BvhWriter
 
     files: dict[str, str] = {}
     npz = out_dir / f"{stem}.refined.npz"
-    aw = AmassWriter(npz, fps=fps)
+    # A job replaces its own outputs (a rerun, a resume after a kill while it wrote them):
+    # the AMASS writer never writes over a file (it takes the next free name), so its take
+    # goes to a scratch folder of this job, emptied first, and is renamed over the npz
+    work = out_dir / f".{stem}.refined.npz.work"
+    shutil.rmtree(work, ignore_errors=True)
+    journal_of(npz).unlink(missing_ok=True)  # an earlier version's journal beside it (the folder is locked)
+    work.mkdir()
+    aw = AmassWriter(work / npz.name, fps=fps)
     bvh_tmp = out_dir / f"{stem}.refined.bvh.tmp"
+    bvh_tmp.unlink(missing_ok=True)  # one a kill left
     bw = BvhWriter(bvh_tmp, fps=fps)
     for p in poses:
         aw.write(p)
         bw.write(p)
     aw.close()
     bw.close()
-    os.replace(bvh_tmp, out_dir / f"{stem}.refined.bvh")
-    files["amass"] = str(npz)
-    files["bvh"] = str(out_dir / f"{stem}.refined.bvh")
+    if aw.path.exists():
+        os.replace(aw.path, npz)
+        files["amass"] = str(npz)
+    else:  # no finite pose: no take (and no stale one of an earlier run named as this one's)
+        npz.unlink(missing_ok=True)
+    shutil.rmtree(work, ignore_errors=True)
+    if bvh_tmp.exists():
+        os.replace(bvh_tmp, out_dir / f"{stem}.refined.bvh")
+        files["bvh"] = str(out_dir / f"{stem}.refined.bvh")
+    else:
+        (out_dir / f"{stem}.refined.bvh").unlink(missing_ok=True)
     if recording is not None and recording.suffix == ".mcap":
         from mocapd.drivers.recording import McapRecorder, iter_recording
 
