@@ -147,8 +147,8 @@ class Trace:
     capture_ns: capture timestamp (earliest view of a set).
     read_ns: ``time.monotonic_ns()`` when the source thread received it.
     live_clock: capture_ns is on this process's monotonic clock (live
-        cameras); replayed files carry their own time, so latency is then
-        measured from ``read_ns``.
+        cameras; a replayed file's frames: when they were due on the file timeline, see the
+        source loop); else latency is measured from ``read_ns``.
     stages_ms: time each stage spent on it (not counting mailbox waits).
     """
 
@@ -492,8 +492,13 @@ class _CameraWorker:
                     if time.monotonic() - self.last_frame_mono > self.cfg.read_timeout_s:
                         self.up = False
                     continue
+                due_ns = None
                 if p.data_time and "pts_ns" in f.meta:
-                    # replay: the file's own time, identical on every run
+                    # replay: the file's own time, identical on every run; the source's own stamp
+                    # is when the frame was due on this host's monotonic clock (the file timeline's
+                    # epoch + pts), what latency counts from: a replay that falls behind the
+                    # recorded timing shows it in e2e, as a live camera's backlog would
+                    due_ns = f.timestamp_ns
                     f = dataclasses.replace(f, timestamp_ns=int(f.meta["pts_ns"]))
                 if self.last_ts is not None and f.timestamp_ns <= self.last_ts:  # a driver must never go back in time
                     log.debug("camera %s: frame out of order dropped", self.name)
@@ -516,10 +521,13 @@ class _CameraWorker:
                 self.up = True
                 self.last_frame_mono = time.monotonic()
                 p._frame_arrived()
-                live = abs(now - f.timestamp_ns) < 5_000_000_000
+                if due_ns is not None:
+                    trace = Trace(due_ns, now, True)
+                else:
+                    trace = Trace(f.timestamp_ns, now, abs(now - f.timestamp_ns) < 5_000_000_000)
                 p._skew_gate(self.name, f.timestamp_ns)
                 try:
-                    p._sync_box.put(self.name, (f, Trace(f.timestamp_ns, now, live)))
+                    p._sync_box.put(self.name, (f, trace))
                 except Closed:
                     break
                 p._dispatch.offer(f"frame:{self.name}", f)
@@ -1028,14 +1036,27 @@ class Pipeline:
         if kp3d is not None and kp3d.frame == "world" and len(kp3d.cameras or ()) >= 2:
             # triangulated (not one view lifted): the next set's swap check starts from it
             self._swap_prior = (kp3d.timestamp_ns, np.where((kp3d.conf > 0)[:, None], kp3d.xyz_m, np.nan))
+        t_filter = 0.0
         if kp3d is not None and self.cfg.filter.enabled and self.cfg.filter.target == "keypoints":
-            if kp3d.frame != getattr(self, "_kp_filter_frame", None):
+            tf0 = time.perf_counter()
+            # a new frame, or the person gone for lost_after_s (as the tracking state decides a
+            # loss, here from the keypoints themselves, so that a lossless replay stays
+            # deterministic): the filter starts afresh, as the fitter and the pose filter do on
+            # reacquisition, instead of pulling the first frames back to where the person was
+            good = _n_good(kp3d.conf, self.cfg.fitting.min_conf) >= self.cfg.filter.min_tracked_keypoints
+            last = getattr(self, "_kp_filter_seen_ns", None)
+            gone = last is not None and kp3d.timestamp_ns - last > self.cfg.filter.lost_after_s * 1e9
+            if kp3d.frame != getattr(self, "_kp_filter_frame", None) or gone:
                 self._kp_filter.reset()
                 self._kp_filter_frame = kp3d.frame
+            if good:
+                self._kp_filter_seen_ns = kp3d.timestamp_ns
             xyz = self._kp_filter(kp3d.xyz_m, kp3d.timestamp_ns, (kp3d.conf > 0)[:, None])
             xyz = np.where(np.isfinite(xyz), xyz, kp3d.xyz_m)
             kp3d = dataclasses.replace(kp3d, xyz_m=xyz)
-        dt = time.perf_counter() - t0
+            t_filter = time.perf_counter() - tf0
+            trace.stages_ms["kp_filter"] = t_filter * 1e3  # counted in the filter stage
+        dt = time.perf_counter() - t0 - t_filter
         trace.stages_ms["fusion"] = dt * 1e3
         self.metrics.stage("fusion", dt)
         if kp3d is not None and self._recorder is not None:
@@ -1179,8 +1200,12 @@ class Pipeline:
                 out = dataclasses.replace(self._last_pose, tracking="lost", seq=item.seq,
                                           timestamp_ns=item.timestamp_ns)
             t2 = time.perf_counter()
-            self.metrics.stage("filter", t2 - t1)
-            item.trace.stages_ms["filter"] = (t2 - t1) * 1e3
+            # the filter stage: the keypoint filter (in fusion, target "keypoints") or the pose
+            # filter, with the tracking update
+            t_kp = item.trace.stages_ms.pop("kp_filter", 0.0) * 1e-3
+            t_filt = (t2 - t1) + t_kp
+            self.metrics.stage("filter", t_filt)
+            item.trace.stages_ms["filter"] = t_filt * 1e3
             e2e_ms = None
             if out is not None:
                 if self.lossless:
@@ -1188,8 +1213,8 @@ class Pipeline:
                     # processing path without queueing (slowest view's perception +
                     # fusion + fit pick-up to hand-over)
                     st = item.trace.stages_ms
-                    e2e = (time.monotonic_ns() - fit_pick_ns) * 1e-9 + (st.get("perception", 0.0)
-                                                                         + st.get("fusion", 0.0)) * 1e-3
+                    e2e = (time.monotonic_ns() - fit_pick_ns) * 1e-9 + t_kp + (st.get("perception", 0.0)
+                                                                                + st.get("fusion", 0.0)) * 1e-3
                 else:  # live: from capture (or from the read, for files with their own time)
                     e2e = (time.monotonic_ns() - item.trace.start_ns) * 1e-9
                 # the pose carries its stage times and its end-to-end latency (ms)

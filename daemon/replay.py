@@ -356,11 +356,14 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     budget = _SetBudget(max_frames, lossless=fast)
     sources: dict[str, list[_ReplaySource]] = {}
 
+    arrived: list[float] = []  # perf_counter at each collected result
+
     def collect(r: FrameResult) -> None:
         if not budget.take(r.seq):
             enough.set()
             return
         results.append(r)
+        arrived.append(time.perf_counter())
         if on_result is not None:
             on_result(r)
         if budget.full:
@@ -395,21 +398,39 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         n_skip = max((getattr(s, "skipped", 0) for s in srcs), default=0)
         if n_skip:
             skipped[name] = n_skip
+    timing = {}
+    if arrived:
+        timing["startup_s"] = arrived[0] - t0  # models, fitter, the first set through the stages
+        timing["result_span_s"] = arrived[-1] - arrived[0]
+        timing["recorded_span_s"] = (results[-1].timestamp_ns - results[0].timestamp_ns) * 1e-9
     return ReplayRun(results, [c.name for c in cfg.cameras], wall, pipe.stats(), pipe.metrics.summary(),
                      getattr(pipe, "recording_file", None),
                      {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete,
-                      "skipped": skipped},
+                      "skipped": skipped, **timing},
                      dict(pipe.calibration))
 
 
 def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
     n = run.frames
+    ex = run.extra
+    span = ex.get("result_span_s", 0.0)
+    if n >= 2 and span > 0:  # while sets came out, not counting the start-up
+        through = f"{(n - 1) / span:.1f} frame sets/s (after a {ex['startup_s']:.1f} s start-up)"
+    else:
+        through = f"{n / run.wall_s:.1f} frame sets/s" if run.wall_s > 0 else "-"
     rows = [
         ("frames", f"{n}"),
-        ("throughput", f"{n / run.wall_s:.1f} frame sets/s" if run.wall_s > 0 else "-"),
+        ("throughput", through),
         ("tracking", f"{100.0 * run.tracked / n:.1f} %" if n else "-"),
-        ("cameras", f"{len(run.cameras)} ({'triangulated' if run.extra.get('multiview') else 'single view'})"),
+        ("cameras", f"{len(run.cameras)} ({'triangulated' if ex.get('multiview') else 'single view'})"),
     ]
+    rec = ex.get("recorded_span_s", 0.0)
+    if not ex.get("lossless", True) and n >= 2 and span > 0 and rec > 0:
+        speed = rec / span  # --realtime: how fast the recording went by
+        note = f"{speed:.2f}x the recorded speed ({rec:.2f} s of recording in {span:.2f} s)"
+        if speed < 0.9:
+            note += ": behind the recorded timing (the files could not be read and processed at their rate)"
+        rows.append(("playback", note))
     for stage in ("perception", "fusion", "fitting", "filter", "e2e"):
         s = run.summary.get(stage)
         if s and s.get("count"):

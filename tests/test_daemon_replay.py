@@ -540,3 +540,61 @@ def test_an_image_folder_with_a_bad_image_replays_the_rest_and_says_so(tmp_path)
     assert err is None and run.frames == 7
     assert run.extra["skipped"] == {"imgs": 1} and not run.extra["incomplete"]
     assert ("imgs skipped", "1 frame(s) that do not decode (named in the log)") in summary_rows(run)
+
+
+def test_a_realtime_replay_that_falls_behind_says_so(tmp_path, monkeypatch):
+    """--realtime on a machine that cannot read the files at their rate: 1.65 s of the
+    4-view demo took ~5 s, and the summary showed neither that nor the lag (e2e counted
+    from the read, throughput included the start-up; audit). Now e2e counts from when the
+    frame was due, and a playback row gives the speed."""
+    import time as _time
+
+    import cv2
+
+    from mocapd.daemon.config import validate_dict
+    from mocapd.daemon.replay import summary_rows
+    from mocapd.drivers.cameras.files import ImageFolderCamera
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i in range(40):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), np.full((24, 32, 3), i * 5, np.uint8))
+    orig = ImageFolderCamera._next_image
+
+    def slow(self):  # a decoder at ~half the recorded rate
+        _time.sleep(0.02)
+        return orig(self)
+
+    monkeypatch.setattr(ImageFolderCamera, "_next_image", slow)
+    cfg = validate_dict({"cameras": [{"name": "imgs", "kind": "images", "path": str(folder), "fps": 100,
+                                      "realtime": True}],
+                         "recording": {"enabled": False}, "outputs": []}, "<test>")  # fmt: skip
+    run, err = _in_thread(lambda: run_replay(cfg, fast=False, components=_real_video_components(FakeRig())), 60)
+    assert err is None and run.frames >= 10
+    speed = run.extra["recorded_span_s"] / run.extra["result_span_s"]
+    assert 0.2 < speed < 0.7
+    row = dict(summary_rows(run))["playback"]
+    assert "behind the recorded timing" in row
+    # the lag grows to ~0.2 s over the 40 frames: e2e from the due time shows it
+    assert run.summary["e2e"]["p99"] > 100.0
+    assert "start-up" in dict(summary_rows(run))["throughput"]
+
+
+def test_the_keypoint_filter_restarts_when_the_person_is_reacquired(tmp_path):
+    """The fitter and the pose filter restarted on reacquisition, the keypoint filter (the
+    default target) did not: the first frames back were pulled towards where the person
+    had been before the loss (5-10 mm on the demo; audit). Restarted, the first frame back
+    passes through unfiltered, as with the filter off."""
+    def run(enabled: bool):
+        rig = FakeRig(fps=60, n_frames=90, file_time=True, meta_fn=lambda c, s: {"none": 20 <= s < 60})
+        cfg = replay_config(_videos(tmp_path, 1), outputs=False)
+        cfg = cfg.model_copy(update={"filter": cfg.filter.model_copy(update={"enabled": enabled})})
+        return run_replay(cfg, fast=True, components=make_components(rig, [FakeSink(queue_len=100)]))
+
+    on, off = run(True), run(False)
+    states = [r.tracking for r in on.results]
+    i = states.index("reacquired")
+    assert "lost" in states[:i] and on.results[i].seq == off.results[i].seq
+    assert np.array_equal(on.results[i].kp3d.xyz_m, off.results[i].kp3d.xyz_m)
+    # and the filter works again after it (the next frames are smoothed, not raw)
+    assert not np.array_equal(on.results[i + 2].kp3d.xyz_m, off.results[i + 2].kp3d.xyz_m)
