@@ -598,6 +598,7 @@ class ScanReport:
 
 
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_METADATA = 1, 2, 3, 4, 5, 6, 0x0C
+_OP_ATTACHMENT = 0x09
 
 
 def _partial_chunk_messages(body: bytes) -> tuple[int, int | None]:
@@ -635,14 +636,15 @@ def _chunk_span(body: bytes) -> str:
 
 
 class _Scanner:
-    def __init__(self, path: str | Path, topics: set[str] | None = None):
+    def __init__(self, path: str | Path, topics: set[str] | None = None, raw: bool = False):
         self.path = Path(path)
         self.topics = topics
+        self.raw = raw  # yield the mcap library's records as they are (iter_records)
         self.report = ScanReport()
 
     def __iter__(self) -> Iterator[RecordedMessage]:
         from mcap.data_stream import ReadDataStream
-        from mcap.records import Channel, Chunk, Message, Metadata, Schema
+        from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
         from mcap.stream_reader import breakup_chunk
 
         rep = self.report
@@ -661,6 +663,15 @@ class _Scanner:
             channels: dict[int, tuple[str, str]] = {}
 
             def handle(records) -> Iterator[RecordedMessage]:
+                if self.raw:
+                    for r in records:
+                        if isinstance(r, Channel):
+                            channels[r.id] = (r.topic, "")
+                        elif isinstance(r, Message):
+                            rep.topics[channels.get(r.channel_id, ("?", ""))[0]] += 1
+                            rep.messages += 1
+                        yield r
+                    return
                 for r in records:
                     if isinstance(r, Schema):
                         schemas[r.id] = r.name
@@ -707,7 +718,11 @@ class _Scanner:
                     elif op == _OP_METADATA:
                         m = Metadata.read(stream)
                         rep.metadata[m.name] = dict(m.metadata)
-                        recs = []
+                        recs = [m] if self.raw else []
+                    elif self.raw and op == _OP_HEADER:
+                        recs = [Header.read(stream)]
+                    elif self.raw and op == _OP_ATTACHMENT:
+                        recs = [Attachment.read(stream)]
                     else:
                         recs = []
                 except Exception as e:  # noqa: BLE001 - a corrupt record ends the readable part
@@ -739,6 +754,16 @@ def iter_recording(path: str | Path, topics: set[str] | None = None) -> _Scanner
     """An iterable of :class:`RecordedMessage` in file order (``topics``: only these);
     after iterating, ``.report`` is the :class:`ScanReport`. Tolerates truncation."""
     return _Scanner(path, topics)
+
+
+def iter_records(path: str | Path) -> _Scanner:
+    """The file's records as the ``mcap`` library reads them, in file order and
+    unparsed: ``Header``, ``Schema``, ``Channel``, ``Message``, ``Metadata`` and
+    ``Attachment`` (those of the summary section too: a schema or channel can come
+    twice, with its id), for a copy that keeps every byte (payloads, publish times,
+    sequence numbers, foreign schemas). Tolerates truncation and damaged chunks as
+    :func:`iter_recording` does; after iterating, ``.report`` is the :class:`ScanReport`."""
+    return _Scanner(path, raw=True)
 
 
 # ------------------------------------------------------------- decoding

@@ -77,3 +77,95 @@ def test_a_job_killed_while_writing_its_outputs_writes_them_on_resume(tmp_path, 
     z, zr = np.load(res["files"]["amass"]), np.load(ref["files"]["amass"])  # resumed = uninterrupted
     assert np.array_equal(z["poses"], zr["poses"]) and np.array_equal(z["trans"], zr["trans"])
     assert (out / "toy.refined.bvh").read_text() == Path(ref["files"]["bvh"]).read_text()
+
+
+@pytest.fixture(scope="module")
+def toy_body():
+    from mocapd.fitting.toy_body import make_toy_body
+
+    return make_toy_body()
+
+
+def _with_foreign_channels(src: Path, dst: Path) -> Path:
+    """src plus what another tool may have added: a channel of its own schema (JSON with
+    its own spacing), a binary channel without a schema, channel metadata, publish times
+    and sequence numbers of its own, an attachment and a metadata record."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        r = make_reader(f)
+        w = Writer(g)
+        w.start(profile="x-test", library="other")
+        for m in r.iter_metadata():
+            w.add_metadata(m.name, m.metadata)
+        w.add_metadata("site", {"room": "lab 2"})
+        note = w.register_channel("/notes", "json", w.register_schema("user.Note", "jsonschema", b'{"type": "object"}'),
+                                  {"origin": "notes app"})
+        blob = w.register_channel("/blob", "application/octet-stream", 0)
+        sm, cm = {}, {}
+        for i, (s, c, m) in enumerate(r.iter_messages(log_time_order=False)):
+            if s.id not in sm:
+                sm[s.id] = w.register_schema(s.name, s.encoding, s.data)
+            if c.id not in cm:
+                cm[c.id] = w.register_channel(c.topic, c.message_encoding, sm[s.id], c.metadata)
+            w.add_message(cm[c.id], m.log_time, m.data, m.publish_time + 7, i)
+            if i == 0:
+                w.add_message(note, m.log_time, b'{"text": "start of take", "v": 1.50}', m.log_time + 1, 3)
+                w.add_message(blob, m.log_time, b"\x00\xffnot json", m.log_time, 4)
+        w.add_attachment(1, 2, "notes.txt", "text/plain", b"hello")
+        w.finish()
+    return dst
+
+
+def _mcap_content(path: Path):
+    """(messages, metadata, attachments, schemas) as the mcap library reads them."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        msgs = [(c.topic, c.message_encoding, dict(c.metadata), (s.name, s.encoding, bytes(s.data)) if s else None,
+                 m.log_time, m.publish_time, m.sequence, bytes(m.data))
+                for s, c, m in r.iter_messages(log_time_order=False)]
+        meta = [(m.name, dict(m.metadata)) for m in r.iter_metadata()]
+        att = [(a.name, a.media_type, a.create_time, a.log_time, bytes(a.data)) for a in r.iter_attachments()]
+        header = r.get_header()
+    return msgs, meta, att, header
+
+
+REFINE_METADATA = "mocapd.refine"  # the job's record in the refined MCAP
+
+
+def test_the_refined_mcap_is_a_full_copy_of_the_recording(tmp_path, toy_body):
+    """Messages were parsed and dumped again through mocapd's own schemas: a channel of
+    another schema raised KeyError at the very end of the job, JSON changed its spacing and a
+    binary payload could not be written; the recording's metadata was overwritten."""
+    from test_refine_qa_inputs import make_recording
+
+    from mocapd.fitting.anerf.job import REFINED_TOPIC, run_job
+
+    rec = _with_foreign_channels(make_recording(tmp_path / "plain.mcap", toy_body), tmp_path / "take.mcap")
+    res = run_job(rec, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=toy_body,
+                  show_progress=False)
+    assert res["files"]["mcap"] == str(tmp_path / "out" / "take.refined.mcap")
+    assert not list((tmp_path / "out").glob("*.tmp"))
+    o_msgs, o_meta, o_att, o_head = _mcap_content(rec)
+    n_msgs, n_meta, n_att, n_head = _mcap_content(Path(res["files"]["mcap"]))
+    assert [m for m in n_msgs if not m[0].startswith(REFINED_TOPIC)] == o_msgs  # every byte, time, sequence
+    refined = [m for m in n_msgs if m[0] == REFINED_TOPIC]
+    assert len(refined) == res["frames"] == 3
+    assert len([m for m in n_msgs if m[0] == REFINED_TOPIC + "/skeleton"]) == 3
+    assert n_att == o_att and n_head.profile == o_head.profile
+    assert n_meta[:-1] == o_meta and n_meta[-1][0] == REFINE_METADATA  # the recording's own, then the job's
+    info = n_meta[-1][1]
+    assert info["source"] == str(rec.resolve()) and info["refined_topic"] == REFINED_TOPIC
+    assert int(info["refined_unix_ns"]) > 0 and json.loads(info["settings"])["iters"] == TINY["iters"]
+
+    # a refined recording refined again: its /pose_refined and refinement record are replaced
+    again = run_job(res["files"]["mcap"], tmp_path / "again", refine_cfg(tmp_path), overrides=TINY, body=toy_body,
+                    show_progress=False)
+    a_msgs, a_meta, _, _ = _mcap_content(Path(again["files"]["mcap"]))
+    assert [m for m in a_msgs if not m[0].startswith(REFINED_TOPIC)] == o_msgs
+    assert len([m for m in a_msgs if m[0] == REFINED_TOPIC]) == 3
+    assert [n for n, _ in a_meta] == [n for n, _ in o_meta] + [REFINE_METADATA]
+    assert a_meta[-1][1]["source"] == res["files"]["mcap"]

@@ -5,8 +5,9 @@ recording (frames of every camera matched to the realtime ``/pose``, masks,
 calibration, background), trains (resuming a checkpoint in ``out_dir``), and
 writes, atomically:
 
-- ``<stem>.refined.mcap`` — a copy of the recording plus the refined poses on
-  ``/pose_refined`` (each frame keeps its own betas and scale);
+- ``<stem>.refined.mcap`` — a copy of the recording, record for record, plus the
+  refined poses on ``/pose_refined`` (each frame keeps its own betas and scale) and a
+  ``mocapd.refine`` metadata record (:func:`copy_with_refined`);
 - ``<stem>.refined.npz`` (AMASS) and ``<stem>.refined.bvh``;
 - ``report.json`` and ``renders/*.png``
 
@@ -22,6 +23,7 @@ import json
 import logging
 import os
 import shutil
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -39,6 +41,7 @@ from mocapd.fitting.anerf.scene import (
 log = logging.getLogger(__name__)
 
 REFINED_TOPIC = "/pose_refined"
+REFINE_METADATA = "mocapd.refine"  # the refined MCAP's record of what the refinement was
 
 
 def _identity_camera(cam):
@@ -266,8 +269,10 @@ def output_stem(path) -> str:
     return p.stem or p.name
 
 
-def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None, fps: float) -> dict[str, str]:
-    """Refined MCAP copy (when there is a recording), AMASS npz and BVH; returns their paths."""
+def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None, fps: float,
+                  meta: dict | None = None) -> dict[str, str]:
+    """Refined MCAP copy (when there is a recording; ``meta``: its ``mocapd.refine``
+    metadata, :func:`copy_with_refined`), AMASS npz and BVH; returns their paths."""
     from mocapd.drivers.outputs.amass import AmassWriter, journal_of
     from mocapd.drivers.outputs.bvh import BvhWriter
 
@@ -301,23 +306,125 @@ def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None,
     else:
         (out_dir / f"{stem}.refined.bvh").unlink(missing_ok=True)
     if recording is not None and recording.suffix == ".mcap":
-        from mocapd.drivers.recording import McapRecorder, iter_recording
-
         dst = out_dir / f"{stem}.refined.mcap"
-        tmp = out_dir / f"{stem}.refined.mcap.tmp"
-        w = McapRecorder(tmp, metadata={"refined_from": str(recording), "refined_topic": REFINED_TOPIC})
-        try:
-            for m in iter_recording(recording):
-                if m.topic == REFINED_TOPIC or m.topic.startswith(REFINED_TOPIC + "/"):
-                    continue  # a re-refined recording replaces the old result
-                w._write(m.topic, m.schema, m.payload, m.log_time_ns)
-            for p in poses:
-                w.write_pose(p, topic=REFINED_TOPIC)
-        finally:
-            w.close()
-        os.replace(tmp, dst)
+        copy_with_refined(recording, dst, poses, meta or {})
         files["mcap"] = str(dst)
     return files
+
+
+def _is_refined_topic(topic: str) -> bool:
+    return topic == REFINED_TOPIC or topic.startswith(REFINED_TOPIC + "/")
+
+
+def _refined_records(poses: list, scratch: Path) -> list[tuple]:
+    """The refined poses as MCAP records, encoded as the recorder encodes a pose (written
+    with it to ``scratch`` and read back): (topic, (schema name, encoding, data), message
+    encoding, channel metadata, Message), in time order."""
+    from mcap.records import Channel, Message, Schema
+
+    from mocapd.drivers.recording import McapRecorder, iter_records
+
+    try:
+        with McapRecorder(scratch) as w:
+            for p in poses:
+                w.write_pose(p, topic=REFINED_TOPIC)
+        schemas: dict[int, tuple] = {}
+        channels: dict[int, tuple] = {}
+        out = []
+        for r in iter_records(scratch):
+            if isinstance(r, Schema):
+                schemas[r.id] = (r.name, r.encoding, bytes(r.data))
+            elif isinstance(r, Channel):
+                channels[r.id] = (r.topic, schemas[r.schema_id], r.message_encoding, dict(r.metadata))
+            elif isinstance(r, Message):
+                out.append((*channels[r.channel_id], r))
+    finally:
+        scratch.unlink(missing_ok=True)
+    out.sort(key=lambda x: x[-1].log_time)  # stable: a pose before its skeleton
+    return out
+
+
+def copy_with_refined(recording: Path, dst: Path, poses: list, meta: dict[str, str]) -> None:
+    """``dst``: a full copy of ``recording`` — every schema, channel, message (its bytes,
+    log and publish time, sequence), metadata record and attachment as they are, read
+    and written with the ``mcap`` library's records — plus the refined poses on
+    ``/pose_refined`` (and its skeleton), each after the recording's messages of its
+    time, and a metadata record ``mocapd.refine`` (``meta``: what the refinement was).
+    The recording's own ``/pose_refined`` topics and ``mocapd.refine`` record (it was
+    refined before) are replaced. Atomic (a temporary file beside ``dst``, then rename);
+    a truncated recording is copied up to its last readable record."""
+    from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
+    from mcap.writer import CompressionType, Writer
+
+    from mocapd.drivers.recording import iter_records
+
+    tmp = dst.with_name(dst.name + ".tmp")
+    refined = _refined_records(poses, dst.with_name(dst.name + ".poses.tmp"))
+    schema_ids: dict[int, int] = {0: 0}  # the recording's schema id -> the copy's (0: no schema)
+    by_content: dict[tuple, int] = {}  # (name, encoding, data) -> the copy's id
+    channel_ids: dict[int, int | None] = {}  # the recording's channel id -> the copy's (None: left out)
+    refined_channels: dict[str, int] = {}
+    scan = iter_records(recording)
+    try:
+        with open(tmp, "wb") as f:
+            w = Writer(f, compression=CompressionType.ZSTD)
+            started = False
+            k = 0  # the next refined record
+
+            def put_refined(before_ns: int | None) -> None:
+                nonlocal k
+                while k < len(refined) and (before_ns is None or refined[k][-1].log_time < before_ns):
+                    topic, schema, enc, ch_meta, m = refined[k]
+                    ch = refined_channels.get(topic)
+                    if ch is None:
+                        sid = by_content.get(schema)
+                        if sid is None:
+                            sid = by_content[schema] = w.register_schema(*schema)
+                        ch = refined_channels[topic] = w.register_channel(topic, enc, sid, ch_meta)
+                    w.add_message(ch, m.log_time, m.data, m.publish_time, m.sequence)
+                    k += 1
+
+            for r in scan:
+                if not started:
+                    w.start(profile=r.profile if isinstance(r, Header) else "", library="mocapd")
+                    started = True
+                if isinstance(r, Schema):
+                    if r.id not in schema_ids:  # (the summary section repeats them)
+                        schema_ids[r.id] = sid = w.register_schema(r.name, r.encoding, r.data)
+                        by_content.setdefault((r.name, r.encoding, bytes(r.data)), sid)
+                elif isinstance(r, Channel):
+                    if r.id in channel_ids:
+                        continue
+                    sid = schema_ids.get(r.schema_id)
+                    if _is_refined_topic(r.topic) or sid is None:  # replaced / its schema unreadable
+                        channel_ids[r.id] = None
+                        continue
+                    channel_ids[r.id] = w.register_channel(r.topic, r.message_encoding, sid, dict(r.metadata))
+                elif isinstance(r, Message):
+                    ch = channel_ids.get(r.channel_id)
+                    if ch is not None:
+                        put_refined(r.log_time)
+                        w.add_message(ch, r.log_time, r.data, r.publish_time, r.sequence)
+                elif isinstance(r, Metadata):
+                    if r.name != REFINE_METADATA:
+                        w.add_metadata(r.name, dict(r.metadata))
+                elif isinstance(r, Attachment):
+                    w.add_attachment(r.create_time, r.log_time, r.name, r.media_type, r.data)
+            if not started:
+                w.start(profile="", library="mocapd")
+            put_refined(None)
+            w.add_metadata(REFINE_METADATA, {key: str(v) for key, v in meta.items()})
+            w.finish()
+    except BaseException as e:
+        tmp.unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            raise RecordingError(f"writing {dst}: {e}") from e
+        raise
+    rep = scan.report
+    if not rep.complete:
+        log.warning("%s: %s; its refined copy %s holds what could be read (%d messages)", recording,
+                    rep.error or "incomplete", dst, rep.messages)
+    os.replace(tmp, dst)
 
 
 def _writable_folder(out: Path) -> None:
@@ -394,7 +501,12 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
         return {"finished": False, "step": rep.get("step")}
     stem = output_stem(input_path)
     poses = refined_poses(scene, trainer.refined(), body)
-    files = write_outputs(out, stem, poses, input_path, scene.fps)
+    meta = {"source": str(input_path.resolve()), "refined_topic": REFINED_TOPIC,
+            "pose_topic": scene.meta.get("pose_topic", "/pose"), "refined_unix_ns": time.time_ns(),
+            "cameras": ",".join(c.name for c in scene.cameras), "frames": scene.n_frames,
+            "body": scene.meta.get("body", ""), "max_side": max_side, "device": str(dev),
+            "settings": json.dumps(rep.get("settings", {}), sort_keys=True, default=str)}
+    files = write_outputs(out, stem, poses, input_path, scene.fps, meta)
     result = {"finished": True, "input": str(input_path), "report": {k: v for k, v in rep.items() if k != "settings"},
               "files": files, "frames": scene.n_frames, "cameras": [c.name for c in scene.cameras],
               "device": str(dev)}
