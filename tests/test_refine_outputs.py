@@ -169,3 +169,22 @@ def test_the_refined_mcap_is_a_full_copy_of_the_recording(tmp_path, toy_body):
     assert len([m for m in a_msgs if m[0] == REFINED_TOPIC]) == 3
     assert [n for n, _ in a_meta] == [n for n, _ in o_meta] + [REFINE_METADATA]
     assert a_meta[-1][1]["source"] == res["files"]["mcap"]
+
+
+def test_an_mcap_recording_of_any_name_gets_its_refined_mcap(tmp_path, toy_body, scene_file):
+    """`submit` takes an MCAP by its first bytes, whatever its name: the job wrote no refined
+    MCAP for one not named *.mcap."""
+    from test_refine_qa_inputs import make_recording
+
+    from mocapd.fitting.anerf.job import run_job
+
+    rec = make_recording(tmp_path / "take.mcap", toy_body)
+    renamed = rec.rename(tmp_path / "take.bin")
+    res = run_job(renamed, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=toy_body,
+                  show_progress=False)
+    assert res["files"]["mcap"] == str(tmp_path / "out" / "take.refined.mcap")
+    assert len([m for m in _mcap_content(Path(res["files"]["mcap"]))[0] if m[0] == "/pose_refined"]) == 3
+    scene = tmp_path / "scene.dat"  # a saved scene, also by its content
+    scene.write_bytes(scene_file.read_bytes())
+    res = run_job(scene, tmp_path / "out2", refine_cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert res["finished"] and "mcap" not in res["files"] and Path(res["files"]["amass"]).is_file()

@@ -305,11 +305,24 @@ def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None,
         files["bvh"] = str(out_dir / f"{stem}.refined.bvh")
     else:
         (out_dir / f"{stem}.refined.bvh").unlink(missing_ok=True)
-    if recording is not None and recording.suffix == ".mcap":
+    if recording is not None and input_kind(recording) == "mcap":  # by content: any name
         dst = out_dir / f"{stem}.refined.mcap"
         copy_with_refined(recording, dst, poses, meta or {})
         files["mcap"] = str(dst)
     return files
+
+
+def input_kind(path: Path) -> str | None:
+    """"mcap" or "scene" (a zip: a saved scene's npz) by the file's first bytes, as
+    ``mocapd refine submit`` accepts an input; None when it is neither or does not read."""
+    from mocapd.drivers.recording import MAGIC
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(MAGIC))
+    except OSError:
+        return None
+    return "mcap" if head == MAGIC else "scene" if head.startswith(b"PK\x03\x04") else None
 
 
 def _is_refined_topic(topic: str) -> bool:
@@ -482,7 +495,8 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
     from mocapd.fitting.anerf.trainer import ANeRFTrainer, settings_from_config
 
     settings, max_side = settings_from_config(cfg, **(overrides or {}))
-    if input_path.suffix == ".npz":
+    kind = input_kind(input_path)
+    if kind == "scene" or (kind is None and input_path.suffix == ".npz"):
         scene = RefineScene.load(input_path)
     else:
         if body is None:  # refine.body: bone lengths of the scene and joints of the write-back
