@@ -523,16 +523,18 @@ def key_lines(text: str) -> dict[tuple, int]:
         m = _HEADER.match(line)
         if m and not _KEY.match(line):
             path = tuple(_split_key(m.group(2)))
-            # resolve indices of enclosing arrays of tables
+            # resolve indices of enclosing arrays of tables; an array nested in one is counted
+            # per element of its parent (the second [[outputs]]'s first [[outputs.channels]] is
+            # outputs[1].channels[0], not channels[n] counted over the whole file)
             resolved: list = []
-            for i in range(len(path)):
-                resolved.append(path[i])
-                pre = tuple(path[: i + 1])
-                if pre in counts and (i < len(path) - 1 or m.group(1) != "[["):
-                    resolved.append(counts[pre] - 1)
-            if m.group(1) == "[[":
-                counts[path] = counts.get(path, 0) + 1
-                resolved.append(counts[path] - 1)
+            for i, name in enumerate(path):
+                resolved.append(name)
+                key = tuple(resolved)
+                if i == len(path) - 1 and m.group(1) == "[[":
+                    counts[key] = counts.get(key, 0) + 1
+                    resolved.append(counts[key] - 1)
+                elif key in counts:
+                    resolved.append(counts[key] - 1)
             table = tuple(resolved)
             out.setdefault(table, n)
             continue

@@ -170,6 +170,17 @@ def test_key_lines_dotted_and_nested():
     assert lines[("arr", 1, "k")] == 7 and lines[("arr", 1, "sub", 0, "z")] == 9
 
 
+def test_key_lines_count_a_nested_array_per_parent_element(tmp_path):
+    """The second output's first channel was looked up as channels[2] (one count over the
+    file) and its error fell back to the [[outputs]] header's line (audit)."""
+    text = ('[[outputs]]\nkind = "maestro"\n[[outputs.channels]]\nname = "a"\n[[outputs.channels]]\n'
+            'name = "b"\n[[outputs]]\nkind = "ssc32"\n[[outputs.channels]]\nmax = 9000\n')
+    lines = key_lines(text)
+    assert lines[("outputs", 0, "channels", 1, "name")] == 6
+    assert lines[("outputs", 1, "channels", 0)] == 9 and lines[("outputs", 1, "channels", 0, "max")] == 10
+    assert ("outputs", 0, "channels", 2) not in lines
+
+
 def test_check_config_cli(tmp_path):
     good = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "check-config", str(DEFAULT_CONFIG)],
                           capture_output=True, text=True)
