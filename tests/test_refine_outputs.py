@@ -188,3 +188,12 @@ def test_an_mcap_recording_of_any_name_gets_its_refined_mcap(tmp_path, toy_body,
     scene.write_bytes(scene_file.read_bytes())
     res = run_job(scene, tmp_path / "out2", refine_cfg(tmp_path), overrides=TINY, show_progress=False)
     assert res["finished"] and "mcap" not in res["files"] and Path(res["files"]["amass"]).is_file()
+
+
+def test_render_every_0_still_gives_the_final_render(tmp_path, scene_file):
+    """config: render_every "0 = only the final one" — it gave none."""
+    from mocapd.fitting.anerf.job import run_job
+
+    out = tmp_path / "job"
+    run_job(scene_file, out, refine_cfg(tmp_path), overrides=dict(TINY, render_every=0), show_progress=False)
+    assert [p.name for p in (out / "renders").iterdir()] == ["final.png"]

@@ -584,8 +584,8 @@ class ANeRFTrainer:
             "train_time_s": self.elapsed_s,
             "settings": asdict(self.s),
         }
-        if self.s.render_every:
-            self.save_render(self.out / "renders" / "final.png")
+        # the final render always (render_every = 0: only this one)
+        self.save_render(self.out / "renders" / "final.png")
         tmp = self.out / "report.json.tmp"
         tmp.write_text(json.dumps(rep, indent=2))
         os.replace(tmp, self.out / "report.json")
