@@ -371,7 +371,10 @@ class HardwareSink(Sink):
             self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi))
             self.last_command = out
             self.sent += 1
-            if now - self._connected_at >= 1.0:
+            # healthy once it has run clean for longer than its driver takes to find a fault
+            # (a silent Dynamixel: 1.5 s by default; a reset after 1 s re-enabled a dead servo
+            # every ~1.6 s, for ever, at the 0.1 s back-off)
+            if now - self._connected_at >= max(1.0, 2.0 * self.driver.fault_detect_s()):
                 self._backoff = 0.1
             self._rate.tick(now)
         except DeviceError as e:

@@ -175,6 +175,29 @@ def test_a_silent_servo_is_a_fault_after_status_misses_reads(bus):
         s._shutdown(0.1)
 
 
+def test_a_servo_that_stays_silent_is_retried_with_a_growing_backoff(bus):
+    """The back-off reset after 1 s of sending, but a silent servo takes 3 x 0.5 s to be
+    found, so the reset always won: retried every 0.1 s for ever, its torque switched on
+    again each time (audit). A connection now counts as healthy only after running clean
+    for longer than its driver needs to find the fault."""
+    bus.silent.add(3)
+    s = sink_on(bus, status_misses=3)
+    waits = []
+    orig = s._lost
+
+    def lost(e, now):
+        orig(e, now)
+        waits.append(s._next_retry - now)
+
+    s._lost = lost
+    try:
+        run(s, 0.0, 14.0, dt=0.02)
+    finally:
+        s._shutdown(0.1)
+    assert len(waits) >= 3 and waits[:3] == pytest.approx([0.1, 0.2, 0.4])
+    assert waits == sorted(waits) and waits[-1] >= 3.2 and len(waits) <= 7  # was 0.1 s every time
+
+
 def test_status_reads_off_sends_only(bus):
     s = sink_on(bus, status_period_s=0)
     try:

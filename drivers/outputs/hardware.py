@@ -254,6 +254,12 @@ class Driver:
         """Read what the device reported since the last tick; raise DeviceIOError on a fault
         (the sink then reports it and reconnects). ``now``: the sink's clock, seconds."""
 
+    def fault_detect_s(self) -> float:
+        """How long after a (re)connect :meth:`poll_status` may take to find a fault that was
+        there all along (a silent servo, a missing heartbeat): the sink counts a connection
+        as healthy, and resets its reconnect back-off, only after running clean for longer."""
+        return 0.0
+
     def encode(self, commands: np.ndarray) -> bytes:
         raise NotImplementedError
 
@@ -364,6 +370,12 @@ class DynamixelDriver(Driver):
         wire = ask + n * (12 * 10 / self.baudrate + RETURN_DELAY_S)
         return max(self.cfg.status_timeout_ms / 1000.0, 1.5 * wire + 5e-3)
 
+    def fault_detect_s(self) -> float:
+        """``status_misses`` reads ``status_period_s`` apart, the last one waited out."""
+        if self.cfg.status_period_s <= 0:
+            return 0.0
+        return self.cfg.status_misses * self.cfg.status_period_s + self.status_wait_s(len(self.index))
+
     def poll_status(self, now):
         """Every ``status_period_s``: Sync Read of Hardware Error Status. A servo reporting a hardware
         error (it has switched its torque off), or silent for ``status_misses`` reads in a row, is a
@@ -468,6 +480,9 @@ class OdriveDriver(_CanDriver):
     def safe_off(self):
         self._state(odrive.AXIS_STATE_IDLE)
         self._enabled = False
+
+    def fault_detect_s(self) -> float:
+        return max(self.timeout, 0.0)  # a missing heartbeat, or not in closed loop, after this
 
     def poll_status(self, now):
         if self.timeout <= 0:
