@@ -455,6 +455,13 @@ class RefineWorker:
         _atomic_json(job.path, d)
         return d["attempts"]
 
+    def _fail(self, job: Job, err: str) -> Job:
+        """Fail the job and make it the status's last failure (every way a job fails)."""
+        done = self.queue.fail(job, err)
+        self.queue.write_status(state="idle", job=None, last_failure={"job": job.id, "error": err,
+                                                                      "finished": time.time()})
+        return done
+
     def run_one(self, job: Job) -> Job:
         out = self.queue.out_dir(job)
         try:
@@ -463,8 +470,8 @@ class RefineWorker:
             attempts = 0
         if attempts >= MAX_ATTEMPTS:  # it took the worker down every time: do not start it again
             log.error("refine job %s: the worker died during each of its %d attempts; failing it", job.id, attempts)
-            return self.queue.fail(job, f"the worker was killed or died during each of {attempts} attempts at this job "
-                                        f"(out of memory? see the worker's log); its folder {out} is kept")
+            return self._fail(job, f"the worker was killed or died during each of {attempts} attempts at this job "
+                                   f"(out of memory? see the worker's log); its folder {out} is kept")
         self._count_attempt(job)
         self.queue.write_status(state="running", job=job.id, step=0, total=None, loss=None, psnr=None,
                                 pose_active=False, pid=os.getpid(), host=socket.gethostname())
@@ -486,14 +493,10 @@ class RefineWorker:
                 log.error("refine job %s failed: %s", job.id, e)
             else:
                 log.exception("refine job %s failed", job.id)
-            err = f"{type(e).__name__}: {e}"
-            done = self.queue.fail(job, err)
-            self.queue.write_status(state="idle", job=None, last_failure={"job": job.id, "error": err,
-                                                                          "finished": time.time()})
-            return done
+            return self._fail(job, f"{type(e).__name__}: {e}")
         if not res.get("finished", True) and not self.stop.is_set():
-            return self.queue.fail(job, f"the job ended unfinished at step {res.get('step')} without being asked "
-                                        f"to stop; its folder {out} is kept")
+            return self._fail(job, f"the job ended unfinished at step {res.get('step')} without being asked "
+                                   f"to stop; its folder {out} is kept")
         if not res.get("finished", True):  # asked to stop: stays in running/, resumed by the next worker
             self._count_attempt(job, -1)
             self.queue.write_status(state="stopping", job=None)
