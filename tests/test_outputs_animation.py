@@ -599,6 +599,9 @@ def test_amass_frames_are_on_the_same_uniform_grid_as_bvh(tmp_path):
     np.testing.assert_allclose(z["poses"][keep], [p.pose_aa.ravel() for p in poses], atol=1e-12)
     np.testing.assert_allclose(z["trans"][12], z["trans"][11] + (z["trans"][14] - z["trans"][11]) / 3, atol=1e-12)
     np.testing.assert_allclose(np.diff(z["timestamps_ns"]), dt, atol=1)
+    # the writer says what it wrote: the grid's frames and rate, not the poses received
+    # (the log said 1757 frames for a file of 1769; audit)
+    assert aw.frames == 47 and aw.written[:2] == (50, 3) and aw.written[2] == pytest.approx(60.0, rel=1e-6)
 
 
 @pytest.mark.parametrize("fps", [30, 24, 20])

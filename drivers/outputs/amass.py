@@ -108,9 +108,10 @@ def _npz_arrays(rec: np.ndarray, fps: float | None, n_betas: int) -> dict[str, n
     }
 
 
-def _write_npz(path: Path, rec: np.ndarray, fps: float | None, gender: str, n_betas: int) -> None:
+def _write_npz(path: Path, rec: np.ndarray, fps: float | None, gender: str, n_betas: int) -> tuple[int, int]:
     """The npz of records ``rec`` (the journal's dtype; :func:`_npz_arrays`), atomically (a
-    temporary file of this process beside it, then rename)."""
+    temporary file of this process beside it, then rename). -> (frames on the grid, of them
+    gap slots filled, the grid's rate in Hz)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{_HOST}.{os.getpid()}.tmp")
     arrays = _npz_arrays(rec, fps, n_betas)
@@ -123,6 +124,7 @@ def _write_npz(path: Path, rec: np.ndarray, fps: float | None, gender: str, n_be
     except OSError as e:
         tmp.unlink(missing_ok=True)
         raise RecordingError(f"{path}: cannot write npz: {e}") from e
+    return len(arrays["poses"]), int(arrays["filled"].sum()), float(arrays["mocap_framerate"])
 
 
 def read_journal(journal: Path) -> tuple[dict | None, np.ndarray | None]:
@@ -287,6 +289,7 @@ class AmassWriter:
         self.journal = journal_of(self.path)  # fixed for the take
         self.fps, self.gender = fps, gender
         self.frames = 0
+        self.written = (0, 0, 0.0)  # (frames on the grid, gap slots filled, rate Hz) once closed
         self.skipped = 0
         self.lost = 0
         self._n_betas = 10  # (the first frame's; the record layout follows from it)
@@ -408,7 +411,7 @@ class AmassWriter:
             return
         try:
             _head, rec = read_journal(self.journal)
-            _write_npz(self.path, rec, self.fps, self.gender, self._n_betas)
+            self.written = _write_npz(self.path, rec, self.fps, self.gender, self._n_betas)
         except RecordingError as e:
             self._release()
             raise RecordingError(f"{e}; the take is kept in {self.journal} (mocapd recover)") from e
@@ -468,7 +471,9 @@ class AmassSink(EventSink):
             if self._recovery is not None:  # (a replay's exit waits for it: the files are whole)
                 self._recovery.join(RECOVERY_WAIT_S)
         if w.frames:
-            log.info("AMASS npz %s: %d frames", self.path, w.frames)
+            n, filled, rate = w.written
+            log.info("AMASS npz %s: %d frames at %.3g fps (%d poses%s)", self.path, n, rate, w.frames,
+                     f"; {filled} gap slot(s) interpolated" if filled else "")  # fmt: skip
         else:
             log.info("AMASS take on %s: no frame, nothing written", self.path)
 
