@@ -964,7 +964,9 @@ def _check_kind_keys(raw: dict, kind: str, loc: tuple, probs: _Problems) -> None
     for key in raw:
         if key in OutputConfig.model_fields and key not in allowed:
             users = [k for k, keys in OUTPUT_KEYS.items() if key in keys]
-            probs.add(loc + (key,), f"a {kind} output does not use {key} (a key of {', '.join(users)} outputs)")
+            hint = {("port", "vmc"): "; its UDP port is udp_port",
+                    ("port", "websocket"): "; its TCP port is tcp_port"}.get((key, kind), "")  # fmt: skip
+            probs.add(loc + (key,), f"a {kind} output does not use {key} (a key of {', '.join(users)} outputs){hint}")
     if kind != "dbc" and isinstance(raw.get("channels"), list):
         for j, ch in enumerate(raw["channels"]):
             if isinstance(ch, dict) and "signal" in ch:

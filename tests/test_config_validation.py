@@ -294,6 +294,11 @@ def test_keys_of_another_output_kind_are_refused(tmp_path):
     assert [(line, k) for line, k, _ in got] == [(7, "outputs[0].tcp_port"), (8, "outputs[0].channels")]
     assert "a vmc output does not use tcp_port (a key of websocket outputs)" in got[0][2]
     assert "a vmc output does not use channels (a key of maestro, ssc32, dynamixel" in got[1][2]
+    # `port` on a network output names the key it has (the docs never did; audit)
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "vmc"\nport = "39539"\n[[outputs]]\nkind = "websocket"\n'
+              'port = "8480"\n', "ports.toml")
+    got = problems(p)
+    assert got[0][2].endswith("its UDP port is udp_port") and got[1][2].endswith("its TCP port is tcp_port")
 
 
 def test_channel_signal_is_for_dbc_only(tmp_path):
