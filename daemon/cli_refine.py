@@ -83,7 +83,7 @@ def _stop_on_signals(stop: threading.Event):
 
 
 def main(args) -> int:
-    from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines
+    from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, job_state, status_lines
 
     cfg = _cfg(args)
     if args.target == "status":
@@ -92,8 +92,11 @@ def main(args) -> int:
         if not any(x.startswith("refine: worker") for x in lines):
             lines.insert(0, f"refine: no worker has run on {cfg.queue_dir}")
         print("\n".join(lines))
+        st = q.read_status()
         for j in q.jobs():
-            print(f"  {j.state:<8} {j.id}  {j.input}" + (f"\n           {j.error}" if j.error else ""))
+            state = job_state(st, j)
+            note = "\n           resumes when a worker starts" if state != j.state else ""
+            print(f"  {state:<8} {j.id}  {j.input}" + (f"\n           {j.error}" if j.error else "") + note)
         return 0
     if args.target == "submit":
         if not args.recording:

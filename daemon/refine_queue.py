@@ -277,6 +277,20 @@ def _worker_alive(st: dict) -> bool | None:
     return True
 
 
+def _runs_now(st: dict, job_id: str | None = None) -> bool:
+    """Whether the status says a live worker is running a job (``job_id``: that one)."""
+    return (st.get("state") == "running" and bool(st.get("job")) and (job_id is None or st.get("job") == job_id)
+            and _worker_alive(st) is not False)
+
+
+def job_state(st: dict, job: Job) -> str:
+    """A job's state as a user should read it: a job left in running/ that no live worker
+    runs (stopped by SIGTERM, or its worker died) is "stopped" (the next worker resumes it)."""
+    if job.state == "running" and not _runs_now(st, job.id):
+        return "stopped"
+    return job.state
+
+
 def status_lines(queue_dir: str | Path) -> list[str]:
     """Human lines for ``mocapd status``: the worker's state and the queue counts."""
     d = Path(queue_dir)
@@ -334,11 +348,12 @@ class RefineMetrics:
         for s in STATES:
             jobs.add_metric([s], float(st.get("counts", {}).get(s, 0)))
         yield jobs
-        total = float(st.get("total") or 0)
-        yield GaugeMetricFamily("mocapd_refine_progress", "fraction of the current job done",
-                                value=(float(st.get("step", 0)) / total) if total else 0.0)
-        yield GaugeMetricFamily("mocapd_refine_psnr_db", "photometric PSNR of the current job",
-                                value=float(st.get("psnr", 0.0) or 0.0))
+        now = _runs_now(st)  # idle, stopped: no current job (not the last one's values)
+        total = float(st.get("total") or 0) if now else 0.0
+        yield GaugeMetricFamily("mocapd_refine_progress", "fraction of the current job done (0 with none)",
+                                value=(float(st.get("step") or 0) / total) if total else 0.0)
+        yield GaugeMetricFamily("mocapd_refine_psnr_db", "photometric PSNR of the current job (0 with none)",
+                                value=float(st.get("psnr") or 0.0) if now else 0.0)
         r = st.get("last_result") or {}
         yield GaugeMetricFamily("mocapd_refine_last_psnr_box_db", "PSNR in the person's box, last job",
                                 value=float(r.get("psnr_box_db", 0.0) or 0.0))

@@ -64,3 +64,66 @@ def test_a_job_that_ends_unfinished_unasked_is_the_last_failure(tmp_path):
     job = q.submit(_recording(tmp_path))
     RefineWorker(cfg, q, backend=_Unfinished()).run(once=True)
     assert job.id in _last_failure_line(q) and "unfinished at step 3" in _last_failure_line(q)
+
+
+def _gauges(q: RefineQueue) -> dict[str, float]:
+    from mocapd.daemon.refine_queue import RefineMetrics
+
+    return {m.name: m.samples[0].value for m in RefineMetrics(q).collect() if m.name != "mocapd_refine_jobs"}
+
+
+class _Progress:
+    """Reports half the job at 20 dB, then stops (asked to) or finishes."""
+
+    def __init__(self, stop: bool):
+        self.stop, self.worker, self.seen = stop, None, None
+
+    def run(self, job, out_dir, progress, should_stop=None):
+        progress(5, 10, {"loss": 0.1, "ema_psnr": 20.0, "pose_active": True})
+        self.seen = _gauges(self.worker.queue)
+        if self.stop:  # SIGTERM: the job checkpoints and stays in running/
+            self.worker.stop.set()
+            return {"finished": False, "step": 5}
+        return {"finished": True, "report": {"psnr_box_db": 21.0, "pose_change": {"mean_joint_mm": 3.0}},
+                "files": {}}
+
+
+def _worker(tmp_path, backend):
+    cfg = refine_cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    w = backend.worker = RefineWorker(cfg, q, backend=backend)
+    return q, w
+
+
+def test_a_job_stopped_by_sigterm_is_listed_as_stopped_not_running(tmp_path, capsys):
+    import argparse
+
+    from mocapd.daemon import cli_refine
+
+    q, w = _worker(tmp_path, _Progress(stop=True))
+    job = q.submit(_recording(tmp_path))
+    w.run(once=True)
+    assert [j.id for j in q.jobs("running")] == [job.id]  # kept to be resumed
+    assert q.read_status()["state"] == "stopped"
+    toml = tmp_path / "refine.toml"
+    toml.write_text(f'[refine]\nqueue_dir = "{q.dir}"\n')
+    p = argparse.ArgumentParser()
+    cli_refine.add_arguments(p)
+    capsys.readouterr()
+    assert cli_refine.main(p.parse_args(["status", "-c", str(toml)])) == 0
+    out = capsys.readouterr().out
+    assert "refine: worker stopped" in out
+    line = next(x for x in out.splitlines() if job.id in x)
+    assert line.split()[0] == "stopped" and "resumes when a worker starts" in out
+
+
+def test_refine_metrics_show_no_current_job_while_idle(tmp_path):
+    """After a job, progress and PSNR kept the finished job's values."""
+    b = _Progress(stop=False)
+    q, w = _worker(tmp_path, b)
+    q.submit(_recording(tmp_path))
+    w.run(once=True)
+    assert b.seen["mocapd_refine_progress"] == 0.5 and b.seen["mocapd_refine_psnr_db"] == 20.0  # while it ran
+    g = _gauges(q)
+    assert g["mocapd_refine_progress"] == 0.0 and g["mocapd_refine_psnr_db"] == 0.0
+    assert g["mocapd_refine_last_psnr_box_db"] == 21.0 and g["mocapd_refine_last_pose_change_mm"] == 3.0
