@@ -65,3 +65,19 @@ def test_keypoints_verb_matches_the_calibration_camera_by_name():
     with pytest.raises(ConfigError, match="no camera matches input 'front'.*--camera"):
         _match_camera(cams, "front", "c.toml")
     assert _match_camera({"only": 0}, "front", "c.toml") == "only"
+
+
+def test_output_into_a_closed_pipe_ends_quietly(tmp_path):
+    """`mocapd status | head -5` ended in a BrokenPipeError traceback (audit)."""
+    import numpy as np
+
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.calibration.formats import save_calibration
+
+    K = np.array([[1000.0, 0, 960], [0, 1000, 540], [0, 0, 1]])
+    cams = {f"cam{i:03d}": CameraModel(f"cam{i:03d}", K, np.zeros(5), (1920, 1080)) for i in range(600)}
+    path = tmp_path / "calib.toml"
+    save_calibration(cams, path)
+    cmd = f"{sys.executable} -m mocapd.daemon.cli calibrate show {path} --json | head -c 20"
+    r = subprocess.run(cmd, shell=True, capture_output=True, text=True, timeout=60)
+    assert len(r.stdout) == 20 and "Traceback" not in r.stderr and "BrokenPipe" not in r.stderr, r.stderr
