@@ -32,7 +32,10 @@ def timed_reads(cfg, n, **kw):
         return (time.perf_counter() - t) / n * 1e3, frames
 
 
-def main() -> int:
+def main(argv=None) -> int:
+    import argparse
+
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args(argv)  # --help, nothing else
     rows = []
     for body in ("toy", "open"):
         for w, h in ((320, 240), (640, 480)):

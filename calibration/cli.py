@@ -41,14 +41,16 @@ def number_arg(cast: Callable = float, low: float = 0.0, high: float | None = No
     return parse
 
 
-def _board_args(p) -> None:
+def _board_args(p, detect: bool = True) -> None:
+    """The board's geometry; with ``detect``, how its views are read (not for ``board``)."""
     p.add_argument("--board", choices=("checkerboard", "charuco"), default="checkerboard", help="target kind")
     p.add_argument("--corners", default="4x7", help="inner corners, COLSxROWS (ChArUco: squares minus one)")
     p.add_argument("--square-mm", type=number_arg(), default=60.0, help="square side in millimetres")
     p.add_argument("--marker-mm", type=number_arg(), default=None, help="ChArUco marker side (default 0.75 square)")
     p.add_argument("--dictionary", default="DICT_4X4_50", help="ChArUco ArUco dictionary")
-    p.add_argument("--every-s", type=number_arg(), default=0.5, help="videos: sample a frame this often (seconds)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    if detect:
+        p.add_argument("--every-s", type=number_arg(), default=0.5, help="videos: sample a frame this often (seconds)")
+        p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def add_arguments(p) -> None:
@@ -80,7 +82,7 @@ def add_arguments(p) -> None:
     pq.add_argument("--out", required=True, help="calibration TOML to write")
 
     pb = sub.add_parser("board", help="write a printable board image (PNG)")
-    _board_args(pb)
+    _board_args(pb, detect=False)
     pb.add_argument("--px-per-square", type=number_arg(int), default=200, help="resolution of the image")
     pb.add_argument("--out", required=True, help="image to write (.png, .bmp, .tif, .jpg)")
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import sys
 
-from mocapd.daemon.control import send_command, socket_path
+from mocapd.daemon.control import SERVICE_SOCKET, send_command, socket_path
 from mocapd.daemon.errors import DeviceNotAvailable
 
 
@@ -21,7 +21,9 @@ def add_arguments(p) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--clear", action="store_true", help="clear a latched e-stop (motion resumes with a ramp)")
     g.add_argument("--status", action="store_true", help="only print whether the e-stop is latched")
-    p.add_argument("--socket", default=None, help=f"control socket (default {socket_path()})")
+    p.add_argument("--socket", default=None,
+                   help=f"control socket (default {socket_path()}; when no daemon answers there, the "
+                        f"system service's {SERVICE_SOCKET})")
     p.add_argument("--json", action="store_true", help="print the daemon's whole reply as JSON")
 
 
