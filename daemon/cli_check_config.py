@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import sys
 
-from mocapd.daemon.config import load_config
+from mocapd.daemon.config import NO_CAMERAS, load_config
 from mocapd.daemon.errors import ConfigError, format_problem
 
 
 def add_arguments(p) -> None:
     p.add_argument("file", nargs="+", help="config TOML file(s) to validate")
+    p.add_argument("--replay", action="store_true",
+                   help="a config for `mocapd replay -c` (its inputs are the cameras): no [[cameras]] needed")
 
 
 def main(args) -> int:
@@ -22,11 +24,19 @@ def main(args) -> int:
         try:
             load_config(f, check_files=True)  # as mocapd run loads it (cameras needed too)
         except ConfigError as e:
+            probs = list(e.problems or [])
+            if getattr(args, "replay", False):
+                probs = [q for q in probs if not (q[2] == "cameras" and q[3] == NO_CAMERAS)]
+                if e.problems and not probs:
+                    print(f"{f}: ok (for mocapd replay -c)")
+                    continue
             bad += 1
-            if e.problems:
-                for prob in e.problems:
-                    print(format_problem(*prob), file=sys.stderr)
-            else:
+            for prob in probs:
+                if prob[2] == "cameras" and prob[3] == NO_CAMERAS:
+                    prob = (*prob[:3], f"{NO_CAMERAS} (a config for `mocapd replay -c`, whose inputs are "
+                                       "its cameras: check it with --replay)")
+                print(format_problem(*prob), file=sys.stderr)
+            if not probs:
                 print(str(e), file=sys.stderr)
             continue
         print(f"{f}: ok")

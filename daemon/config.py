@@ -737,8 +737,12 @@ def _check_cameras(data: dict, base: Config, probs: _Problems, check_files: bool
         if check_files and c.path and (why := _camera_file_problem(c)):
             probs.add(("cameras", i, "path"), why)
     if check_files and not _entries(data, "cameras"):  # what mocapd run would have nothing to run on
-        probs.add(("cameras",), "at least one [[cameras]] entry is needed to run")
+        probs.add(("cameras",), NO_CAMERAS)
     return out
+
+
+#: the problem of a config without cameras (``check-config --replay`` lets it pass)
+NO_CAMERAS = "at least one [[cameras]] entry is needed to run"
 
 
 def _camera_file_problem(c: CameraConfig) -> str | None:

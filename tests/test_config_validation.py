@@ -561,3 +561,16 @@ def test_two_listeners_on_one_tcp_port_are_refused(tmp_path):
                       + 'host = "192.0.2.7"\n'))
     load_config(write(tmp_path, CAMERA + ws.format(n="a", p=0) + ws.format(n="b", p=0) + "[metrics]\nport = 0\n"))
     load_config(write(tmp_path, CAMERA + ws.format(n="a", p=9478) + "[metrics]\nenabled = false\n"))
+
+
+def test_check_config_replay_takes_a_config_without_cameras(tmp_path, capsys):
+    """A config written for `mocapd replay -c` (no [[cameras]]: replay's inputs are them)
+    works there but check-config refused it, with no way round (audit)."""
+    p = write(tmp_path, '[filter]\nenabled = true\n[[outputs]]\nkind = "bvh"\npath = "take.bvh"\n', "rp.toml")
+    rc, out = check_config(capsys, p)
+    assert rc == 1 and "check it with --replay" in out
+    assert cli_main(["check-config", "--replay", str(p)]) == 0
+    assert "ok (for mocapd replay -c)" in capsys.readouterr().out
+    bad = write(tmp_path, "[filter]\nenabld = true\n", "rp2.toml")  # other problems still count
+    assert cli_main(["check-config", "--replay", str(bad)]) == 1
+    assert "filter.enabld: unknown key" in capsys.readouterr().err
