@@ -88,10 +88,12 @@ def main(args) -> int:
     cfg = _cfg(args)
     if args.target == "status":
         lines = status_lines(cfg.queue_dir)
-        q = RefineQueue(cfg.queue_dir)
         if not any(x.startswith("refine: worker") for x in lines):
             lines.insert(0, f"refine: no worker has run on {cfg.queue_dir}")
         print("\n".join(lines))
+        if not Path(cfg.queue_dir).is_dir():  # a query: it creates no queue (beside /etc/mocapd…)
+            return 0
+        q = RefineQueue(cfg.queue_dir)
         st = q.read_status()
         for j in q.jobs():
             state = job_state(st, j)

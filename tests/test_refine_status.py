@@ -127,3 +127,19 @@ def test_refine_metrics_show_no_current_job_while_idle(tmp_path):
     g = _gauges(q)
     assert g["mocapd_refine_progress"] == 0.0 and g["mocapd_refine_psnr_db"] == 0.0
     assert g["mocapd_refine_last_psnr_box_db"] == 21.0 and g["mocapd_refine_last_pose_change_mm"] == 3.0
+
+
+def test_refine_status_is_a_query_and_creates_no_queue(tmp_path, capsys):
+    """`mocapd refine status -c CONFIG` made the queue's folders beside the config (under
+    systemd: beside /etc/mocapd; audit)."""
+    import argparse
+
+    from mocapd.daemon import cli_refine
+
+    toml = tmp_path / "refine.toml"
+    toml.write_text('[refine]\nqueue_dir = "q"\n')
+    p = argparse.ArgumentParser()
+    cli_refine.add_arguments(p)
+    assert cli_refine.main(p.parse_args(["status", "-c", str(toml)])) == 0
+    assert "no worker has run" in capsys.readouterr().out
+    assert not (tmp_path / "q").exists()
