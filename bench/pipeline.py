@@ -3,8 +3,10 @@
 For each view count it runs the real pipeline twice:
 
 - live: the clip looped at its recorded 60 fps through the dropping pipeline,
-  as a camera would feed it: end-to-end latency (frame read → handed to the
-  sinks) p50/p99, poses per second, frames dropped;
+  as a camera would feed it: end-to-end latency (from when the frame was due on the
+  clip's timeline → handed to the sinks, so a source that cannot decode the clip at its
+  rate shows its backlog) p50/p99, poses per second, frames dropped, and the share of
+  the due frames the sources read in the time (below 100 %: the files fell behind);
 - fast: every frame, with backpressure: throughput (frame sets per second).
 
 The overhead beyond model inference is stated separately: per pose,
@@ -84,6 +86,7 @@ def run(views: int, seconds: float) -> dict:
         live_over_p50=np.nanpercentile(over, 50), live_over_p99=np.nanpercentile(over, 99),
         live_rest_p50=np.nanpercentile(rest, 50), live_perc_p50=np.nanpercentile(perc, 50),
         live_frames_in=frames_in, live_drops=sum(stats["drops"].values()),
+        live_read_frac=frames_in / (views * 60.0 * wall),
         perception_p50=summ.get("perception", {}).get("p50", np.nan),
     )
     # fast: every frame of one pass
@@ -164,15 +167,15 @@ def main(argv=None) -> int:
     print(f"pipeline benchmark: Pose2Sim demo clip (1080x1920, 60 fps), {os.cpu_count()} CPU cores, "
           f"load average {os.getloadavg()[0]:.1f}")
     hdr = ("views", "live poses/s", "e2e p50 ms", "e2e p99 ms", "inference p50", "perception p50", "fit p50",
-           "beyond inference p50", "beyond inference p99", "slots+fusion+filter p50", "frames in", "dropped",
-           "fast sets/s")
+           "beyond inference p50", "beyond inference p99", "slots+fusion+filter p50", "frames in",
+           "read/due", "dropped", "fast sets/s")
     print(" | ".join(hdr))
     for r in rows:
         print(" | ".join([
             f"{r['views']}", f"{r['live_poses_per_s']:.1f}", f"{r['live_e2e_p50']:.1f}", f"{r['live_e2e_p99']:.1f}",
             f"{r['live_inf_p50']:.1f}", f"{r['live_perc_p50']:.1f}", f"{r['live_fit_p50']:.1f}",
             f"{r['live_over_p50']:.1f}", f"{r['live_over_p99']:.1f}", f"{r['live_rest_p50']:.1f}",
-            f"{r['live_frames_in']}", f"{r['live_drops']}",
+            f"{r['live_frames_in']}", f"{100 * r['live_read_frac']:.0f} %", f"{r['live_drops']}",
             f"{r['fast_sets_per_s']:.1f}",
         ]))
     print("beyond inference = end-to-end latency minus the slowest view's ONNX inference, per pose;")
