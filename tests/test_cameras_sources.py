@@ -425,6 +425,20 @@ def test_the_cameras_of_one_take_loop_in_step(tmp_path):
     assert got["A"][10] == (0, 1000) and got["B"][8] == (0, 1000) and got["B"][16] == (0, 2000)
     assert all(a[t] == b[t] for t in b if t in a)  # one instant, one recorded frame
 
+    # the daemon opens each camera in its own worker, without sync_timelines: the sources
+    # meet on the shared file timeline, and wrap together there too
+    srcs = [open_camera(c) for c in cfgs]
+    for s in srcs:
+        s.open()
+    got = {s.name: [] for s in srcs}
+    for _ in range(20):
+        for s in srcs:  # interleaved, as the workers read
+            f = s.read(1.0)
+            got[s.name].append((f.meta["index"], f.meta["pts_ns"] // 1_000_000))
+    for s in srcs:
+        s.close()
+    assert got["A"][10] == (0, 1000) and got["B"][8] == (0, 1000) and got["B"][16] == (0, 2000)
+
     # an MCAP of 60 fps frames, replayed with the config's fps at 30: the wrap is 1/60 s
     from mocapd.drivers.recording import McapRecorder
 

@@ -49,19 +49,29 @@ class _SharedEpoch:
     _lock = threading.Lock()
     _members: set[int] = set()
     _epoch: int | None = None
+    _spans: dict[int, int] = {}  # looping members: their length (span_ns), for one loop length
 
     @classmethod
-    def join(cls, src, first_pts_ns: int) -> int:
+    def join(cls, src, first_pts_ns: int, span_ns: int | None = None) -> int:
         with cls._lock:
             if cls._epoch is None:
                 cls._epoch = time.monotonic_ns() - first_pts_ns
             cls._members.add(id(src))
+            if span_ns:
+                cls._spans[id(src)] = int(span_ns)
             return cls._epoch
+
+    @classmethod
+    def loop_span(cls) -> int | None:
+        """The longest length of the looping sources on this timeline (None: none known)."""
+        with cls._lock:
+            return max(cls._spans.values(), default=None)
 
     @classmethod
     def leave(cls, src) -> None:
         with cls._lock:
             cls._members.discard(id(src))
+            cls._spans.pop(id(src), None)
             if not cls._members:
                 cls._epoch = None
 
@@ -82,6 +92,7 @@ class _TimelineSource(CameraSource):
         self._last_pts_ns = 0
         #: one loop's length on the rig's shared timeline (None: this source's own length)
         self.loop_span_ns: int | None = None
+        self._on_shared_epoch = False
         self._pending: RawFrame | None = None
         self.loops = 0
 
@@ -119,17 +130,25 @@ class _TimelineSource(CameraSource):
             except EndOfStream:
                 if not self.cfg.loop:
                     raise
-                if self.loop_span_ns is not None:  # the rig's loop: every source wraps with it
-                    self._loop_offset_ns = (self.loops + 1) * self.loop_span_ns
+                # the rig's loop: every looping source of one timeline wraps with the longest of
+                # them (sync_timelines gives the span; the daemon's sources, each opened by its
+                # own worker, meet in _SharedEpoch); never before this source's own end (a file
+                # one frame longer than its container announced)
+                own = self._last_pts_ns + self._frame_period_ns()
+                span = self.loop_span_ns if self.loop_span_ns is not None else (
+                    _SharedEpoch.loop_span() if self._on_shared_epoch else None)
+                if span is not None:
+                    self._loop_offset_ns = max(self._loop_offset_ns + span, own)
                 else:
-                    self._loop_offset_ns = self._last_pts_ns + self._frame_period_ns()
+                    self._loop_offset_ns = own
                 self.loops += 1
                 self._rewind()
                 img, pts, meta = self._next_image()
             pts += self._loop_offset_ns
             self._last_pts_ns = pts
             if self._t0 is None:
-                self._t0 = _SharedEpoch.join(self, pts)
+                self._t0 = _SharedEpoch.join(self, pts, self.span_ns() if self.cfg.loop else None)
+                self._on_shared_epoch = True
             meta = {**meta, "pts_ns": pts}
             self._pending = RawFrame(img, self._t0 + pts, None, None, meta)
         raw = self._pending
