@@ -110,7 +110,9 @@ class _PipelineProxy:
 
     @property
     def estopped(self) -> bool:
-        return self.svc.estop_latched
+        # a request the main loop has not applied yet counts: during start-up (the socket is up
+        # before the pipeline is built) `mocapd estop` read "clear" although the stop latches
+        return self.svc.estop_latched or self.svc.estop_requested
 
     def estop(self, latched: bool = True) -> None:
         if latched:
@@ -340,6 +342,7 @@ class Service:
         e-stop input still active) leaves it latched, on the preview page too."""
         if self.pipeline is not None and self.pipeline.clear_estop() is False:
             return
+        self.estop_requested = False  # a stop asked for but not applied yet (start-up) is cleared too
         self._estop_carry = False
         self._estop_carry_reason = ""
         # (_estop_shown is the main loop's: it sees the change and sends STATUS= at once)

@@ -93,9 +93,33 @@ class NotifyListener:
 
 
 def in_thread(fn):
-    t = threading.Thread(target=fn, daemon=True)
+    """Run a test's script beside the daemon. A script that fails (an assertion) sends the
+    SIGTERM it would have sent at its end, so the daemon in the test's thread stops and the
+    failure is reported (by the autouse fixture below) instead of the suite hanging on
+    ``svc.run()``."""
+
+    def guarded():
+        try:
+            fn()
+        except BaseException as e:  # noqa: BLE001 - reported by the test (_script_errors)
+            _script_errors.append(e)
+            kill(signal.SIGTERM)
+
+    t = threading.Thread(target=guarded, daemon=True)
     t.start()
     return t
+
+
+_script_errors: list[BaseException] = []
+
+
+@pytest.fixture(autouse=True)
+def _scripts_must_pass():
+    """A script's failure fails its test (it would otherwise only stop the daemon early)."""
+    _script_errors.clear()
+    yield
+    if _script_errors:
+        raise _script_errors[0]
 
 
 def kill(sig):
@@ -431,10 +455,13 @@ def test_a_runtime_folder_others_can_write_is_refused_at_start(tmp_path):
     (tmp_path / "run").chmod(0o777)
     rig = FakeRig(fps=100)
     svc = Service(write_cfg(tmp_path / "m.toml"), make_components(rig), Notifier(env={}))
+    guard = threading.Timer(10.0, kill, (signal.SIGTERM,))  # a daemon that starts after all ends
+    guard.start()
     try:
         with pytest.raises(UnsafeRuntimeDir, match="writable by everyone"):
             svc.run()
     finally:
+        guard.cancel()
         svc.should_exit = True
     assert svc.pipeline is None and not rig.opens  # refused before anything opened
 
@@ -802,3 +829,41 @@ def test_hardware_without_a_control_socket_is_refused(tmp_path, monkeypatch, cap
     _run_with(svc2, script, caplog)
     assert seen == {"ran": True, "reload": True}
     assert any("adds hardware (arm)" in r.getMessage() for r in caplog.records)
+
+
+def test_an_estop_during_start_up_answers_latched_and_a_clear_then_holds(tmp_path, caplog):
+    """The control socket is up before the pipeline is built (the model loading): `mocapd
+    estop` then answered "e-stop clear", exit 0, though the stop latched once the pipeline
+    was up; and a --clear in that window was answered, then the stop latched anyway
+    (review)."""
+    import dataclasses
+
+    from daemon_fakes import FakeDetector
+
+    from mocapd.daemon.control import send_command
+
+    class SlowDetector(FakeDetector):
+        def __init__(self, *a, **k):
+            time.sleep(1.5)  # a model load
+            super().__init__(*a, **k)
+
+    out = {}
+    sock = tmp_path / "run" / "control.sock"
+    for clear in (False, True):
+        comp = dataclasses.replace(make_components(FakeRig(fps=100)), make_detector=SlowDetector)
+        svc = Service(write_cfg(tmp_path / "m.toml"), comp, Notifier(env={}))
+
+        def script(svc=svc, clear=clear):
+            try:
+                assert wait_until(sock.exists, 5) and not svc.started.is_set()
+                r = send_command("estop", sock)
+                c = send_command("clear", sock) if clear else None
+                assert svc.started.wait(10)
+                time.sleep(0.3)
+                out[clear] = (r["estop"], c and c["estop"], send_command("status", sock)["estop"])
+            finally:
+                kill(signal.SIGTERM)
+
+        _run_with(svc, script, caplog)
+    assert out[False] == (True, None, True)   # latched at once, and stays
+    assert out[True] == (True, False, False)  # cleared before it was applied: it stays clear
