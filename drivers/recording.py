@@ -594,6 +594,7 @@ class ScanReport:
 
     @property
     def truncated(self) -> bool:
+        """Not read whole: cut short, or with a damaged chunk skipped (``damaged``)."""
         return not self.complete
 
 
@@ -633,6 +634,23 @@ def _chunk_span(body: bytes) -> str:
     except struct.error:
         return ""
     return f" (messages {start * 1e-9:.3f}–{end * 1e-9:.3f} s)"
+
+
+def _summary_records(path: Path, schemas: dict, channels: dict) -> list:
+    """The Schema and Channel records of a file's summary section that a read has not met
+    (by id), schemas first; [] when the file has no readable summary."""
+    try:
+        from mcap.reader import make_reader
+
+        with open(path, "rb") as fh:
+            summ = make_reader(fh).get_summary()
+    except Exception as e:  # noqa: BLE001 - a cut or damaged footer: nothing to add
+        log.debug("%s: no summary to recover channels from (%s)", path, e)
+        return []
+    if summ is None:
+        return []
+    out = [sc for i, sc in sorted(summ.schemas.items()) if i not in schemas]
+    return out + [ch for i, ch in sorted(summ.channels.items()) if i not in channels]
 
 
 class _Scanner:
@@ -734,6 +752,11 @@ class _Scanner:
                         rep.skipped_bytes += 9 + length
                         rep.error = rep.error or what
                         pos += 9 + length
+                        if len(rep.damaged) == 1:
+                            # the chunk may have carried the first Schema/Channel records of
+                            # the channels used after it: take them from the summary section
+                            # (every later message would be "?" and filtered out, the take lost)
+                            yield from handle(_summary_records(self.path, schemas, channels))
                         continue
                     rep.read_bytes = pos
                     rep.error = f"corrupt record at byte {pos} (opcode {op:#x}): {e}"
@@ -958,9 +981,10 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
                     frames[i] = Frame(fr.camera, fr.image_bgr, fr.timestamp_ns, fr.seq, d, fr.camera_model, fr.meta)
     rec.report = scan.report
     if not rec.report.complete:
-        log.warning("recording %s is truncated: %s; read %d messages, lost %d bytes (at least %d messages)",
-                    rec.path, rec.report.error, rec.report.messages, rec.report.lost_bytes,
-                    rec.report.lost_messages)
+        how = f"has {len(rec.report.damaged)} damaged chunk(s)" if rec.report.damaged else "is truncated"
+        log.warning("recording %s %s: %s; read %d messages, lost %d bytes (at least %d messages)",
+                    rec.path, how, rec.report.error, rec.report.messages, rec.report.lost_bytes,
+                    rec.report.lost_messages)  # fmt: skip
     return rec
 
 
