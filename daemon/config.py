@@ -826,22 +826,38 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
     return out
 
 
+def numbered_name(name: str, taken) -> str:
+    """``name``, or the first of ``name2``, ``name3``, … not in ``taken``: how outputs left
+    unnamed (their kind as name) are told apart (``build_sinks`` and the check below)."""
+    out, n = name, 2
+    while out in taken:
+        out = f"{name}{n}"
+        n += 1
+    return out
+
+
 def _check_output_names(data: dict, probs: _Problems) -> None:
     """A name given twice (enabled outputs) is refused like a duplicate camera name: the second
     was silently renamed (``out12``), so its stats, log lines and metrics went under a name no
-    one wrote. Outputs left unnamed keep their kind as name, numbered (``bvh``, ``bvh2``)."""
-    seen: dict[str, tuple[int, bool]] = {}
+    one wrote. Outputs left unnamed keep their kind as name, numbered (``bvh``, ``bvh2``) as
+    ``build_sinks`` numbers them; a name given that one of those already took is refused too
+    (two unnamed bvh outputs, then one named "bvh2", became bvh, bvh2, bvh22)."""
+    taken: dict[str, tuple[int, str | None]] = {}  # final name -> (output index, unnamed as)
     for i, raw in enumerate(_entries(data, "outputs")):
         o = _valid(OutputConfig, raw)
         if o is None or not o.enabled or o.kind == "recorder":
             continue
-        name, named = o.sink_name, o.name is not None
-        if name in seen and (named or seen[name][1]):
-            k = seen[name][0]
-            probs.add(("outputs", i, "name") if named else ("outputs", i),
-                      f"duplicate output name {name!r} (also outputs[{k}]"
-                      f"{'' if seen[name][1] else ', unnamed ' + name})")
-        seen.setdefault(name, (i, named))
+        name = o.sink_name
+        if o.name is None:
+            taken[numbered_name(name, taken)] = (i, name)
+            continue
+        if name in taken:
+            k, unnamed = taken[name]
+            how = "" if unnamed is None else (f", unnamed {unnamed}" if unnamed == name
+                                               else f", unnamed {unnamed}, numbered {name}")  # fmt: skip
+            probs.add(("outputs", i, "name"), f"duplicate output name {name!r} (also outputs[{k}]{how})")
+            continue
+        taken[name] = (i, None)
 
 
 _ANY_HOST = ("", "0.0.0.0", "::", "*")

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.daemon.config import FILE_OUTPUT_KINDS, output_file
+from mocapd.daemon.config import FILE_OUTPUT_KINDS, numbered_name, output_file
 from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, SafetyError
 from mocapd.drivers.outputs.safety import EstopLatch, SafetyLayer, check_wire
 from mocapd.fitting.types import BodyPose
@@ -477,10 +477,7 @@ def build_sinks(outputs, config_dir: str | Path | None = None) -> list[Sink]:
         if not cfg.enabled or cfg.kind == "recorder":
             continue
         s = build_sink(cfg, config_dir)
-        base, n = s.name, 2
-        while s.name in names:
-            s.name = f"{base}{n}"
-            n += 1
+        s.name = numbered_name(s.name, names)  # (a given name twice is refused at config)
         names.add(s.name)
         sinks.append(s)
     return sinks

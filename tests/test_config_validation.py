@@ -540,6 +540,17 @@ def test_duplicate_output_names_are_refused_naming_the_line(tmp_path, capsys):
     ((_line, k, _msg),) = problems(write(tmp_path, CAMERA + '[[outputs]]\nkind = "bvh"\npath = "a.bvh"\n'
                                          '[[outputs]]\nkind = "amass"\nname = "bvh"\npath = "b.npz"\n'))
     assert k == "outputs[1].name"
+    # a name that an unnamed output's numbering took (became bvh, bvh2, bvh22; review)
+    ((_line, k, msg),) = problems(write(tmp_path, CAMERA + '[[outputs]]\nkind = "bvh"\npath = "a.bvh"\n'
+                                        '[[outputs]]\nkind = "bvh"\npath = "b.bvh"\n'
+                                        '[[outputs]]\nkind = "amass"\nname = "bvh2"\npath = "c.npz"\n'))
+    assert k == "outputs[2].name" and "also outputs[1], unnamed bvh, numbered bvh2" in msg
+    # a given name first: the unnamed ones number round it, as build_sinks does
+    from mocapd.daemon.sinks import build_sinks
+
+    cfg = load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "amass"\nname = "bvh2"\npath = "c.npz"\n'
+                            '[[outputs]]\nkind = "bvh"\npath = "a.bvh"\n[[outputs]]\nkind = "bvh"\npath = "b.bvh"\n'))
+    assert [s.name for s in build_sinks(cfg.outputs, tmp_path)] == ["bvh2", "bvh", "bvh3"]
 
 
 def test_two_listeners_on_one_tcp_port_are_refused(tmp_path):
