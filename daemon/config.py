@@ -432,6 +432,7 @@ class PreviewConfig(Section):
     port: int = Field(8478, ge=0, lt=65536, description="TCP port (0 = any free port)")
     jpeg_fps: float = Field(10.0, gt=0, description="camera frames sent to the page per second")
     jpeg_width: int = Field(640, gt=0, description="frames are scaled to this width for the page")
+    origins: list[str] = Field(default_factory=list, description='more page origins the feed accepts, e.g. "http://localhost:9000" for an SSH tunnel (the page\'s own names and, bound to every interface, the machine\'s addresses are always accepted)')
 
 
 class DaemonConfig(Section):
@@ -860,7 +861,8 @@ def _check_output_names(data: dict, probs: _Problems) -> None:
         taken[name] = (i, None)
 
 
-_ANY_HOST = ("", "0.0.0.0", "::", "*")
+#: bind addresses that mean "every interface"
+ANY_HOST = ("", "0.0.0.0", "::", "*")
 
 
 def _check_tcp_ports(data: dict, probs: _Problems) -> None:
@@ -892,7 +894,7 @@ def _check_tcp_ports(data: dict, probs: _Problems) -> None:
         if port == 0:
             continue
         for h2, p2, _, what2 in seen:
-            if p2 == port and (h2 == host or h2 in _ANY_HOST or host in _ANY_HOST):
+            if p2 == port and (h2 == host or h2 in ANY_HOST or host in ANY_HOST):
                 probs.add(loc, f"TCP port {port} is also the port of {what2}: {what} and {what2} cannot both "
                                "listen on it (give one another port, or 0 for any free one)")
                 break

@@ -53,27 +53,48 @@ CLOSE_TIMEOUT_S = 1.0  # a page's closing handshake (a stalled one is dropped af
 MATCH_TOL_NS = 8_000_000  # a pose within 8 ms of a frame's capture time was fitted from it (< 1/2 frame at 60 fps)
 
 
-_WILDCARD = ("", "0.0.0.0", "::", "*")
-
-
-def page_origins(host: str, port: int) -> list:
-    """The ``Origin`` values the feed accepts: the page's own (``http://127.0.0.1:PORT``,
-    ``http://localhost:PORT``, ``http://[::1]:PORT``, the configured host; for a wildcard bind
-    the machine's name) and none at all (a script, ``websockets`` client). A page of any other
-    site open in the same browser is refused (HTTP 403): it could read the camera images and
-    press the e-stop. DNS rebinding is refused as well, as the Origin is then the other site's
-    name."""
+def _own_addresses() -> list[str]:
+    """This machine's addresses as a LAN page would name them: what its host name resolves
+    to, and the address of the interface that routes outwards (a UDP "connect" sends
+    nothing)."""
     import socket
 
+    out: list[str] = []
+    try:
+        out += [ai[4][0] for ai in socket.getaddrinfo(socket.gethostname(), None)]
+    except OSError:
+        pass
+    for fam, probe in ((socket.AF_INET, ("10.255.255.255", 1)), (socket.AF_INET6, ("fd00::1", 1))):
+        try:
+            with socket.socket(fam, socket.SOCK_DGRAM) as s:
+                s.connect(probe)
+                out.append(s.getsockname()[0])
+        except OSError:
+            pass
+    return [a.split("%")[0] for a in out]
+
+
+def page_origins(host: str, port: int, extra=()) -> list:
+    """The ``Origin`` values the feed accepts: the page's own (``http://127.0.0.1:PORT``,
+    ``http://localhost:PORT``, ``http://[::1]:PORT``, the configured host; for a wildcard bind
+    the machine's names and addresses, so a page opened by the LAN address works), the
+    config's ``preview.origins`` (an SSH tunnel's ``http://localhost:9000``), and none at
+    all (a script, ``websockets`` client). A page of any other site open in the same browser
+    is refused (HTTP 403): it could read the camera images and press the e-stop. DNS
+    rebinding is refused as well, as the Origin is then the other site's name."""
+    import socket
+
+    from mocapd.daemon.config import ANY_HOST
+
     names = ["127.0.0.1", "localhost", "::1"]
-    if host in _WILDCARD:
-        names += [socket.gethostname(), socket.getfqdn()]
+    if host in ANY_HOST:
+        names += [socket.gethostname(), socket.getfqdn(), *_own_addresses()]
     else:
         names.append(host)
     out: list = [None]
     for n in dict.fromkeys(x.lower() for x in names if x):
         out.append(f"http://[{n}]:{port}" if ":" in n else f"http://{n}:{port}")
-    return out
+    return out + [o.rstrip("/") for o in extra if o.rstrip("/") not in out]
 
 
 class _Client:
@@ -100,8 +121,9 @@ class PreviewServer:
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8478, jpeg_fps: float = 10.0,
-                 jpeg_width: int = 640, on_estop: Callable[[], None] | None = None):
+                 jpeg_width: int = 640, on_estop: Callable[[], None] | None = None, origins=()):
         self.host, self.port = host, port
+        self.extra_origins = list(origins)
         self.jpeg_period_s = 1.0 / jpeg_fps
         self.jpeg_width = jpeg_width
         self.on_estop = on_estop
@@ -127,7 +149,7 @@ class PreviewServer:
 
     @classmethod
     def from_config(cls, cfg, on_estop=None) -> PreviewServer:
-        return cls(cfg.host, cfg.port, cfg.jpeg_fps, cfg.jpeg_width, on_estop)
+        return cls(cfg.host, cfg.port, cfg.jpeg_fps, cfg.jpeg_width, on_estop, cfg.origins)
 
     # ------------------------------------------------------------ lifecycle
     @property
@@ -230,7 +252,7 @@ class PreviewServer:
                          max_size=2**16, compression=None, origins=origins,
                          close_timeout=CLOSE_TIMEOUT_S) as server:
             self.port = server.sockets[0].getsockname()[1]
-            origins[:] = page_origins(self.host, self.port)
+            origins[:] = page_origins(self.host, self.port, self.extra_origins)
             self._ready.set()
             await self._shutdown_event.wait()
             # a page that stopped reading holds its send (and so its closing handshake) for

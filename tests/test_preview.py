@@ -125,6 +125,34 @@ def test_page_origins_follow_the_bind_host():
     assert "http://mocap-rig.local:9000" in page_origins("mocap-rig.local", 9000)
     assert "http://192.168.1.5:8478" in page_origins("192.168.1.5", 8478)
     assert "http://[fe80::1]:8478" in page_origins("fe80::1", 8478)
+    # bound to every interface: the page opened by one of the machine's addresses (it got a
+    # 403 by its LAN address; review); a tunnel's origin comes from preview.origins
+    from mocapd.daemon.preview import _own_addresses
+
+    wild = page_origins("0.0.0.0", 8478, ["http://localhost:9000/"])
+    for a in _own_addresses():
+        assert (f"http://[{a}]:8478" if ":" in a else f"http://{a}:8478") in wild
+    assert wild[-1] == "http://localhost:9000" and "http://localhost:9000" not in page_origins("0.0.0.0", 8478)
+
+
+def test_a_tunnel_origin_from_the_config_is_let_in():
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    from mocapd.daemon.config import PreviewConfig
+    from mocapd.daemon.preview import PreviewServer
+
+    srv = PreviewServer.from_config(PreviewConfig(port=0, origins=["http://localhost:9000"])).start()
+    try:
+        url = f"ws://127.0.0.1:{srv.port}/ws"
+        with connect(url, origin="http://localhost:9000") as ws:
+            assert recv_type(ws, "hello")["type"] == "hello"
+        with pytest.raises(InvalidStatus) as ei:
+            with connect(url, origin="http://localhost:9001"):
+                pass
+        assert ei.value.response.status_code == 403
+    finally:
+        srv.stop()
 
 
 def test_nan_pose_is_not_sent(server):
