@@ -15,7 +15,8 @@ from mocapd.daemon.errors import ConfigError, format_problem
 def add_arguments(p) -> None:
     p.add_argument("file", nargs="+", help="config TOML file(s) to validate")
     p.add_argument("--replay", action="store_true",
-                   help="a config for `mocapd replay -c` (its inputs are the cameras): no [[cameras]] needed")
+                   help="a config for `mocapd replay -c` (its inputs are the cameras): [[cameras]] not needed, "
+                        "nor checked")
 
 
 def main(args) -> int:
@@ -25,8 +26,8 @@ def main(args) -> int:
             load_config(f, check_files=True)  # as mocapd run loads it (cameras needed too)
         except ConfigError as e:
             probs = list(e.problems or [])
-            if getattr(args, "replay", False):
-                probs = [q for q in probs if not (q[2] == "cameras" and q[3] == NO_CAMERAS)]
+            if getattr(args, "replay", False):  # replay replaces [[cameras]] by its inputs
+                probs = [q for q in probs if not (q[2] == "cameras" or q[2].startswith("cameras["))]
                 if e.problems and not probs:
                     print(f"{f}: ok (for mocapd replay -c)")
                     continue

@@ -582,6 +582,10 @@ def test_check_config_replay_takes_a_config_without_cameras(tmp_path, capsys):
     assert rc == 1 and "check it with --replay" in out
     assert cli_main(["check-config", "--replay", str(p)]) == 0
     assert "ok (for mocapd replay -c)" in capsys.readouterr().out
+    # a [[cameras]] entry whose file is gone: replay never opens it
+    stale = write(tmp_path, '[[cameras]]\nname = "c"\nkind = "video"\npath = "gone.mp4"\n', "rp3.toml")
+    assert cli_main(["check-config", "--replay", str(stale)]) == 0
+    capsys.readouterr()
     bad = write(tmp_path, "[filter]\nenabld = true\n", "rp2.toml")  # other problems still count
     assert cli_main(["check-config", "--replay", str(bad)]) == 1
     assert "filter.enabld: unknown key" in capsys.readouterr().err

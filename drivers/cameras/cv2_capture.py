@@ -88,6 +88,15 @@ def select_timeout_s(read_timeout_s: float) -> int:
     return max(1, math.ceil(read_timeout_s))
 
 
+def select_timeout_in_effect() -> float:
+    """The select() timeout this process's OpenCV uses: the environment's (the first camera
+    set it, or the user), else OpenCV's default of 10 s."""
+    try:
+        return max(1.0, float(os.environ[V4L_SELECT_TIMEOUT_ENV]))
+    except (KeyError, ValueError):
+        return 10.0
+
+
 def open_device(device: str | int, *, width: int, height: int, fps: float, fourcc: str,
                 read_timeout_s: float) -> Capture:
     """Open a V4L2 device (index or path such as ``/dev/v4l/by-id/...``) with MJPG

@@ -106,6 +106,6 @@ class V4L2Camera(CameraSource):
 
     def _close_internal(self) -> None:
         g, self._grabber = self._grabber, None
-        if g is not None and not g.shutdown(cv2_capture.select_timeout_s(self.cfg.read_timeout_s) + 0.5):
+        if g is not None and not g.shutdown(cv2_capture.select_timeout_in_effect() + 0.5):
             log.warning("camera %s: grabber thread did not stop (driver hung); it releases the "
                         "capture when its read returns", self.name)  # fmt: skip
