@@ -180,6 +180,21 @@ def test_websocket_schema_and_token():
     assert s.host == "127.0.0.1"
 
 
+def _read_seqs(ws, got: list, stop) -> threading.Thread:
+    """A thread appending the ``seq`` of every pose ``ws`` receives to ``got`` until ``stop``."""
+
+    def reader():
+        while not stop.is_set():
+            try:
+                got.append(json.loads(ws.recv(timeout=0.2))["seq"])
+            except TimeoutError:
+                continue
+
+    th = threading.Thread(target=reader, daemon=True)
+    th.start()
+    return th
+
+
 def test_websocket_slow_client_does_not_hold_others():
     from websockets.sync.client import connect
 
@@ -196,15 +211,7 @@ def test_websocket_slow_client_does_not_hold_others():
             fast.recv(timeout=2)
             assert wait_for(lambda: s.stats()["clients"] == 2)
 
-            def reader():
-                while not stop.is_set():
-                    try:
-                        got.append(json.loads(fast.recv(timeout=0.2))["seq"])
-                    except TimeoutError:
-                        continue
-
-            th = threading.Thread(target=reader, daemon=True)
-            th.start()
+            th = _read_seqs(fast, got, stop)
             aa = np.zeros((24, 3))
             i = 0
             end = time.monotonic() + 15
@@ -251,15 +258,7 @@ def test_websocket_stalled_default_client_gets_few_stale_poses():
             fast.recv(timeout=2)
             assert wait_for(lambda: s.stats()["clients"] == 2)
 
-            def reader():
-                while not stop.is_set():
-                    try:
-                        got.append(json.loads(fast.recv(timeout=0.2))["seq"])
-                    except TimeoutError:
-                        continue
-
-            th = threading.Thread(target=reader, daemon=True)
-            th.start()
+            th = _read_seqs(fast, got, stop)
             s.submit(make_pose(aa, seq=0))
             assert json.loads(slow.recv(timeout=2))["seq"] == 0
             last = 300

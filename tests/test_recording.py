@@ -215,37 +215,9 @@ def test_corrupt_chunk_stops_with_earlier_chunks_kept(tmp_path, frames):
     assert not r.complete and r.report.messages > 0 and r.lost_bytes > 0
 
 
-def test_a_damaged_first_chunk_keeps_the_channels_it_carried(tmp_path, frames):
-    """The first chunk holds the Schema and Channel records of the channels it first uses:
-    skipped, every later message had no topic and the whole take was lost (review). The
-    summary section gives them back."""
-    from mcap.reader import make_reader
-
-    path = tmp_path / "c.mcap"
-    with McapRecorder(path, RecordingConfig(chunk_bytes=4000)) as rec:
-        for _ in range(4):
-            for f in frames:
-                rec.write_frame(f)
-    whole = read_recording(path, images=False).report.topics["/a/image"]
-    with open(path, "rb") as fh:
-        c = min(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
-    data = bytearray(path.read_bytes())
-    data[c.chunk_start_offset + c.chunk_length - 20] ^= 0xFF
-    path.write_bytes(bytes(data))
-    rep = read_recording(path, images=False).report
-    assert len(rep.damaged) == 1 and "?" not in rep.topics
-    assert whole - 12 < rep.topics["/a/image"] < whole
-    with open_camera(CameraConfig(name="a", kind="mcap", path=str(path), realtime=False)) as cam:
-        n = 0
-        while cam.read(1.0) is not None:
-            n += 1
-        assert n == rep.topics["/a/image"]
-
-
-def test_a_damaged_chunk_is_skipped_and_the_chunks_after_it_are_read(tmp_path, frames):
-    """One flipped byte inside chunk 2 of 8 lost the rest of the take (28 of 104 images),
-    though the record's frame still led to the next chunk (the mcap library read 7 whole
-    chunks; audit). The damaged chunk is skipped and named; the others are read."""
+def _chunked_take(tmp_path, frames):
+    """A take in many small chunks: -> (path, its /a/image message count, chunk indexes in
+    file order)."""
     from mcap.reader import make_reader
 
     path = tmp_path / "c.mcap"
@@ -256,23 +228,53 @@ def test_a_damaged_chunk_is_skipped_and_the_chunks_after_it_are_read(tmp_path, f
     whole = read_recording(path, images=False).report.topics["/a/image"]
     with open(path, "rb") as fh:
         chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    return path, whole, chunks
+
+
+def _flip_a_byte_in(path, c) -> None:
+    """One flipped byte inside chunk ``c``'s compressed records (its frame holds)."""
+    data = bytearray(path.read_bytes())
+    data[c.chunk_start_offset + c.chunk_length - 20] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _replayed_frames(path) -> tuple[int, str | None]:
+    """(frames an mcap camera replays from ``path``, its ``incomplete`` note)."""
+    with open_camera(CameraConfig(name="a", kind="mcap", path=str(path), realtime=False)) as cam:
+        n = 0
+        while cam.read(1.0) is not None:
+            n += 1
+        return n, cam.incomplete
+
+
+def test_a_damaged_first_chunk_keeps_the_channels_it_carried(tmp_path, frames):
+    """The first chunk holds the Schema and Channel records of the channels it first uses:
+    skipped, every later message had no topic and the whole take was lost (review). The
+    summary section gives them back."""
+    path, whole, chunks = _chunked_take(tmp_path, frames)
+    _flip_a_byte_in(path, chunks[0])
+    rep = read_recording(path, images=False).report
+    assert len(rep.damaged) == 1 and "?" not in rep.topics
+    assert whole - 12 < rep.topics["/a/image"] < whole
+    assert _replayed_frames(path)[0] == rep.topics["/a/image"]
+
+
+def test_a_damaged_chunk_is_skipped_and_the_chunks_after_it_are_read(tmp_path, frames):
+    """One flipped byte inside chunk 2 of 8 lost the rest of the take (28 of 104 images),
+    though the record's frame still led to the next chunk (the mcap library read 7 whole
+    chunks; audit). The damaged chunk is skipped and named; the others are read."""
+    path, whole, chunks = _chunked_take(tmp_path, frames)
     assert len(chunks) >= 4
     c = chunks[1]
-    data = bytearray(path.read_bytes())
-    i = c.chunk_start_offset + c.chunk_length - 20  # inside its compressed records
-    data[i] ^= 0xFF
-    path.write_bytes(bytes(data))
+    _flip_a_byte_in(path, c)
     r = read_recording(path, images=False)
     rep = r.report
     assert len(rep.damaged) == 1 and f"byte {c.chunk_start_offset}" in rep.damaged[0]
     assert not r.complete and rep.error == rep.damaged[0] and rep.lost_bytes == c.chunk_length
     got = rep.topics["/a/image"]
     assert whole - 12 < got < whole  # only the damaged chunk's frames are missing
-    with open_camera(CameraConfig(name="a", kind="mcap", path=str(path), realtime=False)) as cam:
-        n = 0
-        while cam.read(1.0) is not None:
-            n += 1
-        assert n == got and "1 damaged chunk(s), skipped" in cam.incomplete
+    n, note = _replayed_frames(path)
+    assert n == got and "1 damaged chunk(s), skipped" in note
 
 
 def test_dropped_recorder_warns_and_finishes_the_file(tmp_path, frames):
