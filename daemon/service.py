@@ -110,9 +110,11 @@ class _PipelineProxy:
 
     @property
     def estopped(self) -> bool:
-        # a request the main loop has not applied yet counts: during start-up (the socket is up
-        # before the pipeline is built) `mocapd estop` read "clear" although the stop latches
-        return self.svc.estop_latched or self.svc.estop_requested
+        # during start-up (the socket is up before the pipeline is built) a request the main
+        # loop cannot apply yet counts: `mocapd estop` read "clear" although the stop latches
+        # once the pipeline is up. Once it runs, the reply waits for the stop to be applied.
+        svc = self.svc
+        return svc.estop_latched or (svc.pipeline is None and svc.estop_requested)
 
     def estop(self, latched: bool = True) -> None:
         if latched:
@@ -146,6 +148,7 @@ class Service:
         self.force_exit = False
         self.reload_requested = False
         self.estop_requested = False
+        self._building_fanout = None  # the fan-out a build has made, before the pipeline is ours
         self._estop_carry = False  # latched by this service (SIGUSR1, socket, page) or over a reload
         self._estop_carry_reason = ""
         self._estop_shown = False  # what the preview page and STATUS= were last told
@@ -250,6 +253,7 @@ class Service:
 
         def latched_fanout(sinks):
             f = make_fanout(sinks)
+            self._building_fanout = f  # (a clear before the pipeline is assigned reaches it)
             if self._estop_carry or self.estop_requested:  # a request not yet applied counts too
                 reason = self._estop_carry_reason or "estop"
                 latch = getattr(f, "latch", None)
@@ -342,6 +346,10 @@ class Service:
         e-stop input still active) leaves it latched, on the preview page too."""
         if self.pipeline is not None and self.pipeline.clear_estop() is False:
             return
+        if self.pipeline is None:  # start-up: the fan-out may be built, latched, but not yet ours
+            f = getattr(self, "_building_fanout", None)
+            if f is not None and getattr(f, "clear_estop", None) is not None and f.clear_estop() is False:
+                return
         self.estop_requested = False  # a stop asked for but not applied yet (start-up) is cleared too
         self._estop_carry = False
         self._estop_carry_reason = ""

@@ -190,6 +190,9 @@ class FakeSink:
         self.estopped = False
         self._t = None
 
+    def active_estop_input(self):  # as Sink's: a sink without an e-stop input has none
+        return None
+
     def start(self):
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()

@@ -831,6 +831,16 @@ def test_hardware_without_a_control_socket_is_refused(tmp_path, monkeypatch, cap
     assert any("adds hardware (arm)" in r.getMessage() for r in caplog.records)
 
 
+def _answers(sock) -> bool:
+    """The control socket is there and listening (its file appears at bind, before listen)."""
+    from mocapd.daemon.control import send_command
+
+    try:
+        return bool(sock.exists() and send_command("status", sock).get("ok"))
+    except OSError:
+        return False
+
+
 def test_an_estop_during_start_up_answers_latched_and_a_clear_then_holds(tmp_path, caplog):
     """The control socket is up before the pipeline is built (the model loading): `mocapd
     estop` then answered "e-stop clear", exit 0, though the stop latched once the pipeline
@@ -855,7 +865,7 @@ def test_an_estop_during_start_up_answers_latched_and_a_clear_then_holds(tmp_pat
 
         def script(svc=svc, clear=clear):
             try:
-                assert wait_until(sock.exists, 5) and not svc.started.is_set()
+                assert wait_until(lambda: _answers(sock), 5) and not svc.started.is_set()
                 r = send_command("estop", sock)
                 c = send_command("clear", sock) if clear else None
                 assert svc.started.wait(10)
@@ -867,3 +877,56 @@ def test_an_estop_during_start_up_answers_latched_and_a_clear_then_holds(tmp_pat
         _run_with(svc, script, caplog)
     assert out[False] == (True, None, True)   # latched at once, and stays
     assert out[True] == (True, False, False)  # cleared before it was applied: it stays clear
+
+
+def test_a_clear_after_the_latched_fanout_was_built_holds(tmp_path, caplog):
+    """An e-stop during start-up makes the fan-out latched as it is built; a clear after that
+    but before the pipeline is the service's (its warm-up) was answered "clear" and the stop
+    stayed latched (review). The clear reaches the fan-out being built."""
+    import dataclasses
+
+    from daemon_fakes import fake_lift
+
+    from mocapd.daemon.control import send_command
+    from mocapd.daemon.sinks import SinkFanout
+
+    built = threading.Event()
+    made = []
+
+    def fanout(sinks):
+        made.append(SinkFanout(sinks))
+        built.set()
+        return made[-1]
+
+    def slow_lift(kp, *a, **k):
+        if kp.camera == "warm-up":  # after the fan-out is made, before the pipeline is assigned
+            time.sleep(1.5)
+        return fake_lift(kp, *a, **k)
+
+    base = make_components(FakeRig(fps=100))
+
+    def slow_fitter(*a, **k):  # the stop below comes in while the fitter loads: before the fan-out
+        time.sleep(1.0)
+        return base.make_fitter(*a, **k)
+
+    comp = dataclasses.replace(base, lift=slow_lift, make_fanout=fanout, make_fitter=slow_fitter)
+    svc = Service(write_cfg(tmp_path / "m.toml"), comp, Notifier(env={}))
+    sock = tmp_path / "run" / "control.sock"
+    out = {}
+
+    def script():
+        try:
+            assert wait_until(lambda: _answers(sock), 5)
+            assert not built.is_set()
+            r = send_command("estop", sock)
+            assert built.wait(5) and svc.pipeline is None and made[0].estopped  # built latched
+            time.sleep(0.2)
+            c = send_command("clear", sock)
+            assert svc.started.wait(10)
+            time.sleep(0.3)
+            out["r"] = (r["estop"], c["estop"], send_command("status", sock)["estop"])
+        finally:
+            kill(signal.SIGTERM)
+
+    _run_with(svc, script, caplog)
+    assert out["r"] == (True, False, False)
