@@ -6,6 +6,7 @@ outputs' drivers) and what only ``mocapd run`` needs: at least one camera."""
 
 from __future__ import annotations
 
+import re
 import sys
 
 from mocapd.daemon.config import NO_CAMERAS, load_config
@@ -15,8 +16,8 @@ from mocapd.daemon.errors import ConfigError, format_problem
 def add_arguments(p) -> None:
     p.add_argument("file", nargs="+", help="config TOML file(s) to validate")
     p.add_argument("--replay", action="store_true",
-                   help="a config for `mocapd replay -c` (its inputs are the cameras): [[cameras]] not needed, "
-                        "nor checked")
+                   help="a config for `mocapd replay -c` (its inputs are the cameras): no [[cameras]] needed, "
+                        "nor their files")
 
 
 def main(args) -> int:
@@ -26,8 +27,10 @@ def main(args) -> int:
             load_config(f, check_files=True)  # as mocapd run loads it (cameras needed too)
         except ConfigError as e:
             probs = list(e.problems or [])
-            if getattr(args, "replay", False):  # replay replaces [[cameras]] by its inputs
-                probs = [q for q in probs if not (q[2] == "cameras" or q[2].startswith("cameras["))]
+            if getattr(args, "replay", False):
+                # replay replaces [[cameras]] by its inputs: none is needed and their files are
+                # never opened; but replay -c validates the entries' keys, so those still count
+                probs = [q for q in probs if not (q[2] == "cameras" or re.fullmatch(r"cameras\[\d+\]\.path", q[2]))]
                 if e.problems and not probs:
                     print(f"{f}: ok (for mocapd replay -c)")
                     continue

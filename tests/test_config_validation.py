@@ -586,6 +586,10 @@ def test_check_config_replay_takes_a_config_without_cameras(tmp_path, capsys):
     stale = write(tmp_path, '[[cameras]]\nname = "c"\nkind = "video"\npath = "gone.mp4"\n', "rp3.toml")
     assert cli_main(["check-config", "--replay", str(stale)]) == 0
     capsys.readouterr()
+    # but a misspelt key in one is still refused, as replay -c refuses it (review)
+    typo = write(tmp_path, '[[cameras]]\nname = "c"\nkind = "video"\npath = "gone.mp4"\nfsp = 30\n', "rp4.toml")
+    assert cli_main(["check-config", "--replay", str(typo)]) == 1
+    assert "cameras[0].fsp: unknown key" in capsys.readouterr().err
     bad = write(tmp_path, "[filter]\nenabld = true\n", "rp2.toml")  # other problems still count
     assert cli_main(["check-config", "--replay", str(bad)]) == 1
     assert "filter.enabld: unknown key" in capsys.readouterr().err
