@@ -636,17 +636,21 @@ def _chunk_span(body: bytes) -> str:
     return f" (messages {start * 1e-9:.3f}–{end * 1e-9:.3f} s)"
 
 
-def _summary_records(path: Path, schemas: dict, channels: dict) -> list:
-    """The Schema and Channel records of a file's summary section that a read has not met
-    (by id), schemas first; [] when the file has no readable summary."""
+def _summary_records(fh, schemas: dict, channels: dict) -> list:
+    """The Schema and Channel records of the summary section of the file open as ``fh`` (the
+    read's own handle: the path may name another file by now) that a read has not met (by
+    id), schemas first; [] when the file has no readable summary. ``fh``'s position is kept."""
+    pos = fh.tell()
     try:
         from mcap.reader import make_reader
 
-        with open(path, "rb") as fh:
-            summ = make_reader(fh).get_summary()
+        fh.seek(0)  # (the reader checks the magic where the stream stands)
+        summ = make_reader(fh).get_summary()
     except Exception as e:  # noqa: BLE001 - a cut or damaged footer: nothing to add
-        log.debug("%s: no summary to recover channels from (%s)", path, e)
+        log.debug("%s: no summary to recover channels from (%s)", getattr(fh, "name", "?"), e)
         return []
+    finally:
+        fh.seek(pos)
     if summ is None:
         return []
     out = [sc for i, sc in sorted(summ.schemas.items()) if i not in schemas]
@@ -756,7 +760,7 @@ class _Scanner:
                             # the chunk may have carried the first Schema/Channel records of
                             # the channels used after it: take them from the summary section
                             # (every later message would be "?" and filtered out, the take lost)
-                            yield from handle(_summary_records(self.path, schemas, channels))
+                            yield from handle(_summary_records(f, schemas, channels))
                         continue
                     rep.read_bytes = pos
                     rep.error = f"corrupt record at byte {pos} (opcode {op:#x}): {e}"

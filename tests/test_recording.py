@@ -257,6 +257,22 @@ def test_a_damaged_first_chunk_keeps_the_channels_it_carried(tmp_path, frames):
     assert len(rep.damaged) == 1 and "?" not in rep.topics
     assert whole - 12 < rep.topics["/a/image"] < whole
     assert _replayed_frames(path)[0] == rep.topics["/a/image"]
+    # the summary is read through the reader's own open file: a file put in its place while
+    # it reads (a rerun writing the same name) lends it no channels (review)
+    import os
+
+    other = tmp_path / "other.mcap"
+    with McapRecorder(other, RecordingConfig(chunk_bytes=4000)) as rec:
+        rec.write_calibration({"zz": frames[0].camera_model})  # other ids for the channels
+        for f in frames:
+            rec.write_frame(f)
+    scan = iter_recording(path)
+    it = iter(scan)
+    next(it)
+    os.rename(path, tmp_path / "was.mcap")
+    os.replace(other, path)
+    list(it)
+    assert scan.report.topics["/a/image"] == rep.topics["/a/image"] and "?" not in scan.report.topics
 
 
 def test_a_damaged_chunk_is_skipped_and_the_chunks_after_it_are_read(tmp_path, frames):
