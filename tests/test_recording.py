@@ -257,22 +257,6 @@ def test_a_damaged_first_chunk_keeps_the_channels_it_carried(tmp_path, frames):
     assert len(rep.damaged) == 1 and "?" not in rep.topics
     assert whole - 12 < rep.topics["/a/image"] < whole
     assert _replayed_frames(path)[0] == rep.topics["/a/image"]
-    # the summary is read through the reader's own open file: a file put in its place while
-    # it reads (a rerun writing the same name) lends it no channels (review)
-    import os
-
-    other = tmp_path / "other.mcap"
-    with McapRecorder(other, RecordingConfig(chunk_bytes=4000)) as rec:
-        rec.write_calibration({"zz": frames[0].camera_model})  # other ids for the channels
-        for f in frames:
-            rec.write_frame(f)
-    scan = iter_recording(path)
-    it = iter(scan)
-    next(it)
-    os.rename(path, tmp_path / "was.mcap")
-    os.replace(other, path)
-    list(it)
-    assert scan.report.topics["/a/image"] == rep.topics["/a/image"] and "?" not in scan.report.topics
 
 
 def test_a_damaged_chunk_is_skipped_and_the_chunks_after_it_are_read(tmp_path, frames):
@@ -536,3 +520,45 @@ def test_a_cut_recording_says_it_ended_early(tmp_path, frames):
         while cam.read(1.0) is not None:
             pass
         assert cam.incomplete is None
+
+
+def test_the_summary_after_a_damaged_chunk_is_the_read_files_own(tmp_path):
+    """After a damaged chunk the reader took the channel table from whatever file had the
+    name by then (a rerun writing over it while a replay reads): another file's ids
+    relabelled every later message (review). It reads the summary through its own handle."""
+    import os
+
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    def write(path, order):
+        with open(path, "wb") as fh:
+            w = Writer(fh, chunk_size=200)
+            w.start()
+            sid = w.register_schema("s", "jsonschema", b"{}")
+            ids = {t: w.register_channel(t, "json", sid) for t in order}
+            for i in range(80):
+                t = "/x" if i < 40 else "/y"
+                if t not in ids:
+                    ids[t] = w.register_channel(t, "json", sid)
+                w.add_message(ids[t], i * 1000, json.dumps({"i": i}).encode(), i * 1000)
+            w.finish()
+
+    a, b = tmp_path / "a.mcap", tmp_path / "b.mcap"
+    write(a, [])  # /y's Channel record first comes in a later chunk
+    with open(a, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    c = next(c for c in chunks if c.message_end_time >= 40000)  # the chunk that carries /y's record
+    data = bytearray(a.read_bytes())
+    data[c.chunk_start_offset + c.chunk_length - 20] ^= 0xFF
+    a.write_bytes(bytes(data))
+    write(b, ["/y", "/x"])  # the same topics, the ids the other way round
+    scan = iter_recording(a)
+    got = []
+    for k, m in enumerate(scan):
+        if k == 0:  # the name now leads to the other file; this reader's stays open
+            os.rename(a, tmp_path / "was.mcap")
+            os.replace(b, a)
+        got.append((m.topic, m.payload["i"] < 40))
+    assert len(scan.report.damaged) == 1
+    assert all(topic == ("/x" if early else "/y") for topic, early in got) and len(got) > 60
