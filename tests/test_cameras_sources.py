@@ -439,6 +439,14 @@ def test_the_cameras_of_one_take_loop_in_step(tmp_path):
         s.close()
     assert got["A"][10] == (0, 1000) and got["B"][8] == (0, 1000) and got["B"][16] == (0, 2000)
 
+    # a camera alone wraps at its own end, whatever its container announced (a frame count
+    # one too high left a one-frame hole at every wrap; review)
+    v = _write_video(tmp_path / "v.avi", 5, 10.0, 20)
+    with open_camera(CameraConfig(name="v", kind="video", path=str(v), realtime=False, loop=True, fps=10)) as cam:
+        cam.frame_count += 1
+        pts = [cam.read(1.0).meta["pts_ns"] // 1_000_000 for _ in range(12)]
+    assert pts == [100 * i for i in range(12)]
+
     # an MCAP of 60 fps frames, replayed with the config's fps at 30: the wrap is 1/60 s
     from mocapd.drivers.recording import McapRecorder
 

@@ -62,6 +62,14 @@ class _SharedEpoch:
             return cls._epoch
 
     @classmethod
+    def measured(cls, src, span_ns: int) -> None:
+        """A looping member's own length, measured at the end of its first pass: it replaces
+        the announced one (a container's frame count is an estimate)."""
+        with cls._lock:
+            if id(src) in cls._spans:
+                cls._spans[id(src)] = int(span_ns)
+
+    @classmethod
     def loop_span(cls) -> int | None:
         """The longest length of the looping sources on this timeline (None: none known)."""
         with cls._lock:
@@ -135,6 +143,8 @@ class _TimelineSource(CameraSource):
                 # own worker, meet in _SharedEpoch); never before this source's own end (a file
                 # one frame longer than its container announced)
                 own = self._last_pts_ns + self._frame_period_ns()
+                if self._on_shared_epoch and self.loops == 0:
+                    _SharedEpoch.measured(self, own)  # (a single camera then wraps at its own end)
                 span = self.loop_span_ns if self.loop_span_ns is not None else (
                     _SharedEpoch.loop_span() if self._on_shared_epoch else None)
                 if span is not None:
