@@ -93,7 +93,7 @@ def main(args) -> int:
         print("\n".join(lines))
         if not Path(cfg.queue_dir).is_dir():  # a query: it creates no queue (beside /etc/mocapd…)
             return 0
-        q = RefineQueue(cfg.queue_dir)
+        q = RefineQueue(cfg.queue_dir, create=False)
         st = q.read_status()
         for j in q.jobs():
             state = job_state(st, j)

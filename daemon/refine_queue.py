@@ -96,10 +96,13 @@ class Job:
 class RefineQueue:
     """A folder-backed job queue (see the module docstring)."""
 
-    def __init__(self, queue_dir: str | Path):
+    def __init__(self, queue_dir: str | Path, create: bool = True):
+        """``create=False`` for a query (``refine status``, ``mocapd status``): nothing is made;
+        a missing state folder lists no job."""
         self.dir = Path(queue_dir)
-        for s in (*STATES, "out"):
-            (self.dir / s).mkdir(parents=True, exist_ok=True)
+        if create:
+            for s in (*STATES, "out"):
+                (self.dir / s).mkdir(parents=True, exist_ok=True)
 
     # ------------------------------------------------------------ jobs
     def submit(self, recording: str | Path, options: dict | None = None) -> Job:
@@ -296,7 +299,7 @@ def status_lines(queue_dir: str | Path) -> list[str]:
     d = Path(queue_dir)
     if not d.is_dir():
         return []
-    q = RefineQueue(d)
+    q = RefineQueue(d, create=False)
     damaged = [f"refine: {why}" for _, why in q.damaged()]
     if not (d / STATUS_FILE).exists():
         return damaged

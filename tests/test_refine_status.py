@@ -143,3 +143,6 @@ def test_refine_status_is_a_query_and_creates_no_queue(tmp_path, capsys):
     assert cli_refine.main(p.parse_args(["status", "-c", str(toml)])) == 0
     assert "no worker has run" in capsys.readouterr().out
     assert not (tmp_path / "q").exists()
+    (tmp_path / "q").mkdir()  # an empty queue folder: still nothing made in it (review)
+    assert cli_refine.main(p.parse_args(["status", "-c", str(toml)])) == 0
+    assert list((tmp_path / "q").iterdir()) == []
