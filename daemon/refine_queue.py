@@ -73,9 +73,7 @@ def _check_input(p: Path) -> None:
     kind = next((k for m, k in _MAGIC.items() if head.startswith(m)), None)
     if kind is None:
         raise MocapError(f"refine: {p} is neither an MCAP recording nor a saved scene (npz)")
-    if (kind == ".npz") != (p.suffix == ".npz"):  # run_job tells a scene from a recording by the name
-        raise MocapError(f"refine: {p} holds {'a zip/npz' if kind == '.npz' else 'an MCAP recording'} "
-                         f"but is named {p.suffix or 'without a suffix'}: name it *{kind}")
+    # (whatever its name: the job tells a scene from a recording by these same first bytes)
     if kind == ".npz":  # a zip, but is it a scene? (poses.npz, AMASS files are zips too)
         from mocapd.fitting.anerf.scene import read_scene_header
 

@@ -199,16 +199,18 @@ def test_submit_names_an_input_that_cannot_be_a_job(tmp_path, scene_file):
     q = RefineQueue(tmp_path / "q")
     text = tmp_path / "notes.mcap"
     text.write_text("hello\n")
-    misnamed = tmp_path / "scene.mcap"
-    misnamed.write_bytes(scene_file.read_bytes())
     poses = tmp_path / "poses.npz"  # a zip, but a replay's poses, not a scene
     np.savez(poses, poses=np.zeros((3, 72)))
     for bad, what in [(tmp_path, "not a file"), (text, "neither an MCAP recording nor a saved scene"),
-                      (misnamed, "name it *.npz"), (poses, "not a refine scene")]:
+                      (poses, "not a refine scene")]:
         with pytest.raises(MocapError) as e:
             q.submit(bad)
         assert str(bad) in str(e.value) and what in str(e.value)
     assert q.jobs() == []
+    # the name does not matter, the content does (as the job decides: review)
+    misnamed = tmp_path / "scene.dat"
+    misnamed.write_bytes(scene_file.read_bytes())
+    assert q.submit(misnamed).input == str(misnamed.resolve())
 
 
 def test_a_device_this_machine_lacks_is_refused_before_any_job_is_taken(tmp_path, scene_file, monkeypatch):
