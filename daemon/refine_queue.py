@@ -16,8 +16,9 @@ is an atomic rename within the folder)::
 The worker (``mocapd refine worker``) runs at low priority (``os.nice``), takes
 jobs one at a time, oldest first, after resuming any interrupted job. With
 ``refine.backend = "ray"`` it hands each job to a Ray cluster instead of
-running it itself; the job writes the same files either way (the cluster must
-see ``queue_dir``, e.g. on a shared file system).
+running it itself; the job writes the same content either way (the cluster must
+see ``queue_dir``, e.g. on a shared file system; only write times and the device
+recorded in the refine metadata differ).
 """
 
 from __future__ import annotations

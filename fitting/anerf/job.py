@@ -13,8 +13,10 @@ writes, atomically:
 
 (``<stem>``: the input's file name without its extension, :func:`output_stem`).
 
-A job's result is a function of its input and settings only, so the local
-worker and a Ray worker write the same files.
+A job's result (poses, the copied messages, the AMASS and BVH arrays) is a function of
+its input and settings only, so the local worker and a Ray worker write the same content;
+the files differ only in what records when and where they were written (the refine
+metadata record's time, device and source path, the npz's zip timestamps).
 """
 
 from __future__ import annotations
