@@ -16,7 +16,7 @@ import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from mocapd.daemon.errors import ConfigError, MocapError, ModelError
 from mocapd.drivers.outputs import maestro as _maestro  # the wire's limits (leaf modules)
@@ -434,6 +434,16 @@ class PreviewConfig(Section):
     jpeg_width: int = Field(640, gt=0, description="frames are scaled to this width for the page")
     origins: list[str] = Field(default_factory=list, description='more page origins the feed accepts, e.g. "http://localhost:9000" for an SSH tunnel (the page\'s own names and, bound to every interface, the machine\'s addresses are always accepted)')
 
+    @field_validator("origins")
+    @classmethod
+    def _origins(cls, v: list[str]) -> list[str]:
+        # a browser's Origin is scheme://host[:port], lower-case, no path: anything else
+        # would never match, and the page would get a silent 403
+        bad = [o for o in v if not re.fullmatch(r"(?i)https?://[^/\s?#]+", o.rstrip("/"))]
+        if bad:
+            raise ValueError(f"{bad}: each origin is scheme://host[:port], e.g. \"http://localhost:9000\"")
+        return [o.rstrip("/").lower() for o in v]
+
 
 class DaemonConfig(Section):
     """Service behaviour."""
@@ -564,7 +574,7 @@ def _describe(err: dict) -> str:
         return "unknown key (typo?)"
     if t == "missing":
         return "required key is missing"
-    msg = err.get("msg", "invalid")
+    msg = err.get("msg", "invalid").removeprefix("Value error, ")  # (pydantic's prefix for our own checks)
     if "input" in err and t not in ("missing",):
         inp = err["input"]
         if not isinstance(inp, dict | list):

@@ -593,3 +593,12 @@ def test_check_config_replay_takes_a_config_without_cameras(tmp_path, capsys):
     bad = write(tmp_path, "[filter]\nenabld = true\n", "rp2.toml")  # other problems still count
     assert cli_main(["check-config", "--replay", str(bad)]) == 1
     assert "filter.enabld: unknown key" in capsys.readouterr().err
+
+
+def test_preview_origins_must_be_origins(tmp_path):
+    """An origin without its scheme (or with a path) never matches a browser's Origin: the
+    page got a silent 403 (review). Refused at config; upper case and a slash are normalised."""
+    ((_line, k, msg),) = problems(write(tmp_path, CAMERA + '[preview]\norigins = ["localhost:9000"]\n'))
+    assert k == "preview.origins" and "scheme://host[:port]" in msg and not msg.startswith("Value error")
+    cfg = load_config(write(tmp_path, CAMERA + '[preview]\norigins = ["HTTP://LocalHost:9000/"]\n', "ok.toml"))
+    assert cfg.preview.origins == ["http://localhost:9000"]
