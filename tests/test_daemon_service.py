@@ -103,6 +103,10 @@ def in_thread(fn):
             fn()
         except BaseException as e:  # noqa: BLE001 - reported by the test (_script_errors)
             _script_errors.append(e)
+            # only once the daemon has its handler: a SIGTERM before that would end pytest
+            t_end = time.monotonic() + 10.0
+            while signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None) and time.monotonic() < t_end:
+                time.sleep(0.02)
             kill(signal.SIGTERM)
 
     t = threading.Thread(target=guarded, daemon=True)
