@@ -194,15 +194,17 @@ def test_daemon_notify_messages_ready_watchdog_status_stopping(tmp_path):
     assert lis.msgs[-1][1].startswith("STOPPING=1")
 
 
-def _run_with(svc, script, caplog) -> None:
+def _run_with(svc, script, caplog=None, join_s: float = 5.0) -> None:
     """Run the daemon in this thread (signals are real) while ``script`` drives it from
-    another; errors logged meanwhile go to caplog."""
+    another, then wait ``join_s`` for the script; errors logged meanwhile go to caplog."""
+    import contextlib
+
     t = in_thread(script)
     try:
-        with caplog.at_level("ERROR"):
+        with caplog.at_level("ERROR") if caplog is not None else contextlib.nullcontext():
             assert svc.run() == 0
     finally:
-        t.join(5)
+        t.join(join_s)
 
 
 def _refused_reload_runs_on(svc, cfg: Path, added: str) -> bool:
@@ -363,11 +365,7 @@ def test_counters_and_histograms_keep_counting_across_a_reload(tmp_path):
         finally:
             kill(signal.SIGTERM)
 
-    t = in_thread(script)
-    try:
-        assert svc.run() == 0
-    finally:
-        t.join(10)
+    _run_with(svc, script, join_s=10.0)
     b, a = out["before"], out["after"]
     pub_b, pub_a = one(b, "mocapd_poses_published_total"), one(a, "mocapd_poses_published_total")
     assert pub_a >= out["old_published"] + out["new_published_min"] > pub_b
@@ -439,11 +437,9 @@ def test_a_second_daemon_on_the_same_control_socket_refuses_to_start(tmp_path):
         finally:
             kill(signal.SIGTERM)
 
-    t = in_thread(script)
     try:
-        assert svc.run() == 0
+        _run_with(svc, script, join_s=70.0)
     finally:
-        t.join(70)
         lis.close()
     r = out["r"]
     assert r.returncode == 2, r.stderr
