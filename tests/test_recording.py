@@ -503,11 +503,7 @@ def test_replay_keeps_the_recorded_intrinsics(tmp_path):
 
 
 def test_a_cut_recording_says_it_ended_early(tmp_path, frames):
-    path = tmp_path / "full.mcap"
-    with McapRecorder(path, RecordingConfig(chunk_bytes=4000)) as rec:
-        for _ in range(4):
-            for f in frames:
-                rec.write_frame(f)
+    path, _, _ = _chunked_take(tmp_path, frames)
     cut = tmp_path / "cut.mcap"
     data = path.read_bytes()
     cut.write_bytes(data[: len(data) * 2 // 3])
