@@ -377,10 +377,6 @@ def _probe(path: Path) -> tuple[str, int | None]:
         s.close()
 
 
-def _alive(path: Path) -> bool:
-    return _probe(path)[0] == "alive"
-
-
 def _take_lock(lock: Path, sock: Path) -> int:
     """Take the control lock beside the socket (flock, non-blocking) and write our pid into it;
     raise ControlInUse naming the holder's pid when another process holds it. The kernel drops

@@ -58,24 +58,23 @@ def _atomic_json(path: Path, data: dict) -> None:
     os.replace(tmp, path)
 
 
-_MAGIC = {b"\x89MCAP0\r\n": ".mcap", b"PK\x03\x04": ".npz"}
-
-
 def _check_input(p: Path) -> None:
     """A job's input must be an MCAP recording or a saved scene (npz): checked at
-    submission from the first bytes, so a wrong file is named now, not when it runs."""
+    submission from the first bytes, as the job tells them apart (whatever the name), so a
+    wrong file is named now, not when it runs."""
+    from mocapd.fitting.anerf.job import input_kind
+
     if not p.is_file():
         raise MocapError(f"refine: {p} is not a file (a recording .mcap or a saved scene .npz)")
     try:
-        with open(p, "rb") as fh:
-            head = fh.read(8)
+        with open(p, "rb"):
+            pass
     except OSError as e:
         raise MocapError(f"refine: cannot read {p}: {e.strerror or e}") from e
-    kind = next((k for m, k in _MAGIC.items() if head.startswith(m)), None)
+    kind = input_kind(p)
     if kind is None:
         raise MocapError(f"refine: {p} is neither an MCAP recording nor a saved scene (npz)")
-    # (whatever its name: the job tells a scene from a recording by these same first bytes)
-    if kind == ".npz":  # a zip, but is it a scene? (poses.npz, AMASS files are zips too)
+    if kind == "scene":  # a zip, but is it a scene? (poses.npz, AMASS files are zips too)
         from mocapd.fitting.anerf.scene import read_scene_header
 
         read_scene_header(p)

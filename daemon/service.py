@@ -99,7 +99,7 @@ def _hardware_outputs(cfg) -> list[str]:
 
     if cfg is None:
         return []
-    return [o.name or o.kind for o in cfg.outputs if o.enabled and o.kind in HARDWARE_KINDS]
+    return [o.sink_name for o in cfg.outputs if o.enabled and o.kind in HARDWARE_KINDS]
 
 
 class _PipelineProxy:
@@ -347,7 +347,7 @@ class Service:
         if self.pipeline is not None and self.pipeline.clear_estop() is False:
             return
         if self.pipeline is None:  # start-up: the fan-out may be built, latched, but not yet ours
-            f = getattr(self, "_building_fanout", None)
+            f = self._building_fanout
             if f is not None and getattr(f, "clear_estop", None) is not None and f.clear_estop() is False:
                 return
         self.estop_requested = False  # a stop asked for but not applied yet (start-up) is cleared too

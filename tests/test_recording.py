@@ -201,18 +201,19 @@ def test_truncated_anywhere_reads_a_prefix(tmp_path, frames):
     assert any(c > 0 for c in counts[: len(counts) // 2])               # early chunks survive
 
 
-def test_corrupt_chunk_stops_with_earlier_chunks_kept(tmp_path, frames):
-    path = tmp_path / "c.mcap"
-    with McapRecorder(path, RecordingConfig(chunk_bytes=4000)) as rec:
-        for _ in range(3):
-            for f in frames:
-                rec.write_frame(f)
+def test_a_broken_record_frame_stops_with_earlier_chunks_kept(tmp_path, frames):
+    """A chunk whose record frame is broken (its length leads nowhere) ends the readable part:
+    the chunks before it are kept. (Damaged content inside a whole frame is skipped instead:
+    the tests below.)"""
+    path, _, chunks = _chunked_take(tmp_path, frames)
+    c = chunks[len(chunks) // 2]
     data = bytearray(path.read_bytes())
-    mid = len(data) // 2
-    data[mid:mid + 64] = b"\xff" * 64
+    data[c.chunk_start_offset + 1 : c.chunk_start_offset + 9] = (2**62).to_bytes(8, "little")  # its length
     path.write_bytes(bytes(data))
     r = read_recording(path, images=False)
-    assert not r.complete and r.report.messages > 0 and r.lost_bytes > 0
+    rep = r.report
+    assert not r.complete and not rep.damaged and rep.messages > 0 and r.lost_bytes > 0
+    assert rep.read_bytes == c.chunk_start_offset and "ends inside a record" in rep.error
 
 
 def _chunked_take(tmp_path, frames):

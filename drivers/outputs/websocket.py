@@ -16,7 +16,7 @@ sizes and whatever permessage-deflate makes of a pose, plus what its own
 library had queued (websockets' default ``max_queue``: 16 messages); once it
 reads again it gets those, then the newest pose. (A bound in bytes, a small
 SO_SNDBUF plus ``write_limit``, let a client that stalled for 30 s read all
-447 stale poses: deflate made each ~1 KB, Linux doubles SO_SNDBUF, and the
+439 stale poses: deflate made each ~0.7 KB, Linux doubles SO_SNDBUF, and the
 client's receive buffer was never bounded.)
 
 Messages (text frames, JSON; schema ``mocapd.pose/1``; documented in
@@ -55,7 +55,7 @@ SCHEMA = "mocapd.pose/1"
 # Poses a client's websockets library may not have acknowledged yet (a ping follows each pose).
 # At most this many stale poses sit in the buffers between here and a stalled client, and a fast
 # client gets every pose as long as the pose interval exceeds its round trip time / IN_FLIGHT
-# (8 poses per 130 ms RTT at 60 Hz).
+# (8 poses per 133 ms RTT at 60 Hz).
 IN_FLIGHT = 8
 
 
