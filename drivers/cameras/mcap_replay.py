@@ -44,6 +44,11 @@ from mocapd.drivers.recording import (
 
 log = logging.getLogger("mocapd.cameras")
 
+#: what a message that does not decode raises: not an image, a payload that is not JSON
+#: (``{"_raw": ...}``), or one without the keys an image has
+_UNDECODABLE = (RecordingError, KeyError, TypeError, ValueError, AttributeError)
+_UNREAD = object()
+
 
 class McapCamera(_TimelineSource):
     """One camera of a recording."""
@@ -67,6 +72,7 @@ class McapCamera(_TimelineSource):
         self._period_ns = int(round(1e9 / cfg.fps))
         self._last_rec_ns: int | None = None
         self._pending_depth: np.ndarray | None = None
+        self._span = _UNREAD  # span_ns() from the summary, read once
 
     def _open_internal(self) -> None:
         if self._it is not None:
@@ -85,8 +91,8 @@ class McapCamera(_TimelineSource):
         meta = self._scan.report.metadata.get("mocapd", {})
         if "start_monotonic_ns" in meta and self._start_ns is None:  # a rewind keeps the start it found
             self._start_ns = int(meta["start_monotonic_ns"])
-        if self.cfg.loop and self.loops == 0:
-            self.span_ns()  # the recording's own frame period for the wrap
+        if self.cfg.loop and self.loops == 0 and self._span is _UNREAD:
+            self._span = self._summary_span()  # (once; sets the recording's frame period)
 
     def _next_msg(self):
         m, self._peek = self._peek, (next(self._it, None) if self._it is not None else None)
@@ -119,7 +125,7 @@ class McapCamera(_TimelineSource):
                     continue
                 img = decode_image(m.payload)
                 t_rec = payload_ns(m.payload, m.log_time_ns)
-            except (RecordingError, KeyError, TypeError, ValueError, AttributeError) as e:
+            except _UNDECODABLE as e:
                 self._skip(m, e)
                 continue
             depth = None
@@ -128,7 +134,7 @@ class McapCamera(_TimelineSource):
                 self._next_msg()
                 try:
                     mm = decode_image(nxt.payload, cv2.IMREAD_UNCHANGED)
-                except (RecordingError, KeyError, TypeError, ValueError, AttributeError) as e:
+                except _UNDECODABLE as e:
                     self._skip(nxt, e)
                     mm = None
                 if mm is not None and mm.shape[:2] == img.shape[:2]:
@@ -170,7 +176,12 @@ class McapCamera(_TimelineSource):
         """The recording's length from its summary (last message − start + one frame
         period, the period from this camera's message count), None without a summary. The
         period also becomes the wrap's when looping alone (it was ``fps``'s: a 60 fps take
-        looped with a 33 ms hole at ``fps = 30``)."""
+        looped with a 33 ms hole at ``fps = 30``). The summary is read once per camera."""
+        if self._span is _UNREAD:
+            self._span = self._summary_span()
+        return self._span
+
+    def _summary_span(self) -> int | None:
         try:
             from mcap.reader import make_reader
 
@@ -203,7 +214,7 @@ def _ns_or_none(m) -> int | None:
     """A message's payload time, None where the payload has none that reads."""
     try:
         return payload_ns(m.payload, 0)
-    except (KeyError, TypeError, ValueError, AttributeError):
+    except _UNDECODABLE:
         return None
 
 
