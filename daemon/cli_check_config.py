@@ -6,7 +6,6 @@ outputs' drivers) and what only ``mocapd run`` needs: at least one camera."""
 
 from __future__ import annotations
 
-import re
 import sys
 
 from mocapd.daemon.config import NO_CAMERAS, load_config
@@ -22,26 +21,20 @@ def add_arguments(p) -> None:
 
 def main(args) -> int:
     bad = 0
+    replay = getattr(args, "replay", False)
     for f in args.file:
         try:
-            load_config(f, check_files=True)  # as mocapd run loads it (cameras needed too)
+            # as mocapd run loads it (cameras needed too), or as replay -c does (--replay)
+            load_config(f, check_files=True, own_cameras=not replay)
         except ConfigError as e:
-            probs = list(e.problems or [])
-            if getattr(args, "replay", False):
-                # replay replaces [[cameras]] by its inputs: none is needed and their files are
-                # never opened; but replay -c validates the entries' keys, so those still count
-                probs = [q for q in probs if not (q[2] == "cameras" or re.fullmatch(r"cameras\[\d+\]\.path", q[2]))]
-                if e.problems and not probs:
-                    print(f"{f}: ok (for mocapd replay -c)")
-                    continue
             bad += 1
-            for prob in probs:
+            for prob in e.problems or []:
                 if prob[2] == "cameras" and prob[3] == NO_CAMERAS:
                     prob = (*prob[:3], f"{NO_CAMERAS} (a config for `mocapd replay -c`, whose inputs are "
                                        "its cameras: check it with --replay)")
                 print(format_problem(*prob), file=sys.stderr)
-            if not probs:
+            if not e.problems:
                 print(str(e), file=sys.stderr)
             continue
-        print(f"{f}: ok")
+        print(f"{f}: ok (for mocapd replay -c)" if replay else f"{f}: ok")
     return 1 if bad else 0

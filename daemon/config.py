@@ -616,7 +616,7 @@ def _entries(data: dict, key: str) -> list[dict]:
 
 
 def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None = None, *,
-                  check_files: bool | None = None, user_keys: bool = False) -> Config:
+                  check_files: bool | None = None, user_keys: bool = False, own_cameras: bool = True) -> Config:
     """Validate an already-parsed config dict; raise ConfigError naming every problem.
 
     All checks run in one pass and their problems are reported together: the fields
@@ -630,7 +630,10 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     camera, and builds
     each enabled hardware output's driver. ``user_keys``: ``data`` holds only the keys a
     person wrote (a parsed file, :func:`load_config`), so an ``[[outputs]]`` key that its
-    kind does not use is refused (a dict dumped from a Config holds every key)."""
+    kind does not use is refused (a dict dumped from a Config holds every key).
+    ``own_cameras=False``: a config whose cameras another verb supplies (``mocapd replay -c``,
+    whose inputs are its cameras): none is needed and their files are not checked (their
+    keys still are, as replay validates them)."""
     probs = _Problems(file, text)
     cfg = None
     try:
@@ -641,7 +644,7 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     if check_files is None:
         check_files = Path(file).is_file()
     base = Config(source=file)
-    cams = _check_cameras(data, base, probs, check_files)
+    cams = _check_cameras(data, base, probs, check_files, own_cameras)
     model_path = _check_model_path(_valid(ModelConfig, data.get("model")), base, probs)
     body = _check_body(_valid(FittingConfig, data.get("fitting")), base, probs)
     if check_files:
@@ -727,7 +730,8 @@ def _check_recording(r: RecordingConfig | None, base: Config, probs: _Problems) 
 _CAMERA_FILES = {"video": "video file", "mcap": "recording", "images": "image folder"}
 
 
-def _check_cameras(data: dict, base: Config, probs: _Problems, check_files: bool) -> list[CameraConfig]:
+def _check_cameras(data: dict, base: Config, probs: _Problems, check_files: bool,
+                   own: bool = True) -> list[CameraConfig]:
     """Unique names, file kinds have a path, and (``check_files``) the file is there: a
     missing one would be retried as a device fault forever. Returns the cameras with their
     files resolved against the config file's folder (video, image folder, MCAP, synthetic
@@ -745,14 +749,14 @@ def _check_cameras(data: dict, base: Config, probs: _Problems, check_files: bool
         if c.path and not (c.kind == "synthetic" and c.path in ("open", "toy")) and Path(base.source or "").is_file():
             c = c.model_copy(update={"path": str(base.resolve_path(c.path))})
         out.append(c)
-        if check_files and c.path and (why := _camera_file_problem(c)):
+        if check_files and own and c.path and (why := _camera_file_problem(c)):
             probs.add(("cameras", i, "path"), why)
-    if check_files and not _entries(data, "cameras"):  # what mocapd run would have nothing to run on
+    if check_files and own and not _entries(data, "cameras"):  # what mocapd run would have nothing to run on
         probs.add(("cameras",), NO_CAMERAS)
     return out
 
 
-#: the problem of a config without cameras (``check-config --replay`` lets it pass)
+#: the problem of a config without cameras (not for one whose cameras a verb supplies)
 NO_CAMERAS = "at least one [[cameras]] entry is needed to run"
 
 
@@ -1034,7 +1038,7 @@ def _check_dbc(o: OutputConfig, loc: tuple, probs: _Problems) -> None:
             probs.add(loc + ("static_signals", s), f"message {msg.name} has no signal {s!r}")
 
 
-def load_config(path: str | Path | None = None, *, check_files: bool = False) -> Config:
+def load_config(path: str | Path | None = None, *, check_files: bool = False, own_cameras: bool = True) -> Config:
     """Read and validate a TOML config (``None`` = the shipped default).
 
     ``check_files``: also check what the config names on disk as ``mocapd run`` would use
@@ -1060,4 +1064,4 @@ def load_config(path: str | Path | None = None, *, check_files: bool = False) ->
         raise ConfigError(
             f"{p}: not valid TOML", [(str(p), int(m.group(1)) if m else None, "", str(e))]
         ) from e
-    return validate_dict(data, str(p), text, check_files=check_files, user_keys=True)
+    return validate_dict(data, str(p), text, check_files=check_files, user_keys=True, own_cameras=own_cameras)
