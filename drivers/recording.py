@@ -794,6 +794,17 @@ def iter_records(path: str | Path) -> _Scanner:
 
 
 # ------------------------------------------------------------- decoding
+def decode_camera_info(name: str, payload: dict) -> CameraModel:
+    """A ``foxglove.CameraCalibration`` payload (what the recorder writes on
+    ``/<camera>/calibration``) → the camera's intrinsics (no extrinsics: R = I, t = 0); the
+    inverse of :func:`camera_info_payload`."""
+    from mocapd.calibration.camera import CameraModel
+
+    K = np.asarray(payload["K"], dtype=np.float64).reshape(3, 3)
+    return CameraModel(name, K, np.asarray(payload.get("D") or [0.0] * 5, dtype=np.float64),
+                       (int(payload["width"]), int(payload["height"])))  # fmt: skip
+
+
 def decode_calibration(payload: dict) -> dict[str, CameraModel]:
     from mocapd.calibration.camera import CameraModel
 

@@ -26,7 +26,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.errors import DeviceNotAvailable, RecordingError
 from mocapd.drivers.cameras.base import EndOfStream
 from mocapd.drivers.cameras.files import _TimelineSource
@@ -34,6 +33,7 @@ from mocapd.drivers.recording import (
     TOPIC_CALIBRATION,
     camera_info_topic,
     decode_calibration,
+    decode_camera_info,
     decode_image,
     depth_topic,
     image_topic,
@@ -216,11 +216,3 @@ def _ns_or_none(m) -> int | None:
         return payload_ns(m.payload, 0)
     except _UNDECODABLE:
         return None
-
-
-def decode_camera_info(name: str, payload: dict) -> CameraModel:
-    """A ``foxglove.CameraCalibration`` payload (what the recorder writes on
-    ``/<camera>/calibration``) → the camera's intrinsics (no extrinsics: R = I, t = 0)."""
-    K = np.asarray(payload["K"], dtype=np.float64).reshape(3, 3)
-    return CameraModel(name, K, np.asarray(payload.get("D") or [0.0] * 5, dtype=np.float64),
-                       (int(payload["width"]), int(payload["height"])))  # fmt: skip
