@@ -9,6 +9,18 @@ scored by how many views reproject within the outlier threshold and by their
 weighted error; the best pair's inliers are solved again with every inlier
 view, and a few Gauss-Newton steps then minimise the weighted reprojection
 error itself. Everything is batched over the N points.
+
+Depth needs parallax: rays that are nearly parallel (two cameras close together, a
+point far away, all but two close views rejected) meet anywhere along their length, and
+a pixel of noise moves the point far along them. The conditioning of each point is read
+from the Gauss-Newton normal matrix of the views used (:func:`conditioning`): the
+eigenvalues of H = sum_c J_c^T J_c (pixels per metre) give the standard deviation of the
+position along its worst direction (the depth) and across it; their ratio is an
+effective parallax angle (for two views at equal distances exactly the angle between the
+rays, or 180 deg minus it: two cameras facing each other are as blind along the line
+joining them as two side by side, so the largest angle between rays is not the measure).
+Below ``full_parallax_deg`` the point's confidence falls with the depth
+information, to 0 at ``min_parallax_deg``, where the point is dropped.
 """
 
 from __future__ import annotations
@@ -20,6 +32,13 @@ import numpy as np
 from mocapd.calibration.camera import CameraModel
 
 DEFAULT_ERROR_FRAC = 0.03  # outlier threshold as a fraction of the longer image side
+# Effective parallax (degrees) at and above which a point keeps its full confidence, and at
+# and below which it is dropped. The depth standard deviation is 1/sin(parallax/2) times the
+# lateral one: 7.7x at 15 deg, 38x at 3 deg. On the Pose2Sim demo rig (f 1680 px, 3.4 m) a
+# two-view point's lateral std is 1.4 mm per pixel of keypoint noise, so its depth std is
+# 11 mm/px at 15 deg and 55 mm/px at 3 deg (5 px of noise: 5.5 cm and 27 cm, a forearm).
+DEFAULT_FULL_PARALLAX_DEG = 15.0
+DEFAULT_MIN_PARALLAX_DEG = 3.0
 
 
 def undistort_views(cams: list[CameraModel], uv_px: np.ndarray) -> np.ndarray:
@@ -78,23 +97,81 @@ def _residuals_px(Rt: np.ndarray, f_px: np.ndarray, xyz: np.ndarray, xn: np.ndar
     return err, z
 
 
+def _jacobian(Rt: np.ndarray, xyz: np.ndarray):
+    """Normalised projections p (C, N, 2) of xyz (N, 3) and their Jacobians d p / d X (C, N, 2, 3)."""
+    R = Rt[:, :, :3]
+    Xc = np.einsum("cij,nj->cni", R, xyz) + Rt[:, None, :, 3]
+    z = Xc[..., 2]
+    z_safe = np.where(np.abs(z) < 1e-9, 1e-9, z)
+    p = Xc[..., :2] / z_safe[..., None]
+    # d proj / d Xc = [[1/z, 0, -x/z^2], [0, 1/z, -y/z^2]]
+    J_c = np.zeros(Xc.shape[:2] + (2, 3))
+    J_c[..., 0, 0] = 1 / z_safe
+    J_c[..., 1, 1] = 1 / z_safe
+    J_c[..., 0, 2] = -p[..., 0] / z_safe
+    J_c[..., 1, 2] = -p[..., 1] / z_safe
+    return p, np.einsum("cnab,cbk->cnak", J_c, R)
+
+
+def _information(Rt: np.ndarray, f_px: np.ndarray, xyz: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) normal matrix sum_c f_c^2 J_c^T J_c over the views in mask (C, N), in pixels^2
+    per metre^2: the inverse covariance of the position for 1 px of noise in every view (the
+    confidences are not a noise model and are left out). Zero where xyz is not finite."""
+    fin = np.isfinite(xyz).all(-1)
+    _, J = _jacobian(Rt, np.where(fin[:, None], xyz, 0.0))
+    m = mask & fin[None] & np.isfinite(J).all((-1, -2))
+    J = np.where(m[..., None, None], J * f_px[:, None, None, None], 0.0)
+    return np.einsum("cnak,cnal->nkl", J, J)
+
+
+def _parallax_sin2(H: np.ndarray) -> np.ndarray:
+    """(N,) sin^2(parallax / 2) = smallest / largest eigenvalue of the normal matrix H (N, 3, 3):
+    (lateral std / depth std)^2; 0 where H is singular (one view or none)."""
+    lam = np.linalg.eigvalsh(H)  # ascending
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = lam[:, 0] / lam[:, 2]
+    return np.where(lam[:, 2] > 0, np.clip(np.nan_to_num(q), 0.0, 1.0), 0.0)
+
+
+def conditioning(
+    cams: list[CameraModel], xyz: np.ndarray, used: np.ndarray, noise_px: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """How well the views ``used`` (C, N) determine the points xyz (N, 3).
+
+    Returns ``parallax_deg (N,)``, the effective angle between the rays: 2 asin(sqrt(l_min /
+    l_max)) of the normal matrix (its eigenvalues l), for two views at equal distances the
+    angle a between their rays or 180 - a, whichever is smaller, 0 with fewer than two views; and ``depth_std_m (N,)``, the standard
+    deviation of the position along its worst direction (nearly along the rays) for
+    ``noise_px`` of pixel noise in every view (inf where undetermined, NaN where xyz is).
+    """
+    xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    used = np.asarray(used, dtype=bool).reshape(len(cams), -1)
+    H = _information(_extrinsics(cams), _focal_px(cams), xyz, used)
+    lam = np.linalg.eigvalsh(H)
+    par = np.degrees(2 * np.arcsin(np.sqrt(_parallax_sin2(H))))
+    with np.errstate(divide="ignore"):
+        std = float(noise_px) / np.sqrt(np.maximum(lam[:, 0], 0.0))
+    one = used.sum(0) < 2  # (rank 2 at most: rounding leaves a tiny smallest eigenvalue)
+    par, std = np.where(one, 0.0, par), np.where(one, np.inf, std)
+    fin = np.isfinite(xyz).all(-1)
+    return np.where(fin, par, np.nan), np.where(fin, std, np.nan)
+
+
+def _parallax_factor(q: np.ndarray, min_deg: float, full_deg: float) -> np.ndarray:
+    """Confidence factor from q = sin^2(parallax / 2): 1 at and above full_deg, 0 at and below
+    min_deg, in between linear in q (in the depth information 1 / depth variance)."""
+    q_min, q_full = np.sin(np.radians(min_deg) / 2) ** 2, np.sin(np.radians(full_deg) / 2) ** 2
+    if q_full <= q_min:
+        return (q > q_min).astype(np.float64) if min_deg > 0 else np.ones_like(q)
+    return np.clip((q - q_min) / (q_full - q_min), 0.0, 1.0)
+
+
 def _gauss_newton(Rt, xn, w, xyz, iters: int):
     """Minimise sum_c w_c^2 |proj_c(X) - x_c|^2 over X, batched over N (few iterations): the
     squared weights, as the weighted DLT rows (w_c times each view's equations) have them."""
-    R = Rt[:, :, :3]
     for _ in range(iters):
-        Xc = np.einsum("cij,nj->cni", R, xyz) + Rt[:, None, :, 3]
-        z = Xc[..., 2]
-        z_safe = np.where(np.abs(z) < 1e-9, 1e-9, z)
-        p = Xc[..., :2] / z_safe[..., None]
+        p, J = _jacobian(Rt, xyz)  # (C, N, 2), (C, N, 2, 3)
         r = np.nan_to_num(p - xn)  # (C, N, 2)
-        # d proj / d Xc = [[1/z, 0, -x/z^2], [0, 1/z, -y/z^2]]
-        J_c = np.zeros(Xc.shape[:2] + (2, 3))
-        J_c[..., 0, 0] = 1 / z_safe
-        J_c[..., 1, 1] = 1 / z_safe
-        J_c[..., 0, 2] = -p[..., 0] / z_safe
-        J_c[..., 1, 2] = -p[..., 1] / z_safe
-        J = np.einsum("cnab,cbk->cnak", J_c, R)  # (C, N, 2, 3)
         ww = (w**2)[..., None, None]
         H = np.einsum("cnak,cnal->nkl", J * ww, J) + 1e-12 * np.eye(3)
         g = np.einsum("cnak,cna->nk", J * ww, r)
@@ -117,6 +194,8 @@ def triangulate(
     max_error_px: float | None = None,
     min_conf: float = 0.0,
     refine_iters: int = 3,
+    full_parallax_deg: float = DEFAULT_FULL_PARALLAX_DEG,
+    min_parallax_deg: float = DEFAULT_MIN_PARALLAX_DEG,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Triangulate N points seen by C cameras.
 
@@ -128,10 +207,15 @@ def triangulate(
         3 % of each camera's longer image side (58 px at 1920, 19 px at 640: body
         keypoint noise grows with the image, a fixed number fits no rig).
     refine_iters: Gauss-Newton steps on the weighted reprojection error after the DLT.
+    full_parallax_deg, min_parallax_deg: a point whose views used meet at an effective
+        parallax (:func:`conditioning`) under full_parallax_deg has its confidence scaled
+        by its depth information relative to that at full_parallax_deg, reaching 0 at
+        min_parallax_deg, at and below which it is not triangulated (NaN, confidence 0,
+        no view used). 0 and 0 turn the check off.
 
     Returns ``xyz (N, 3)`` world metres (NaN where not triangulated), ``conf (N,)``
-    the mean confidence of the views used (0 where not triangulated), and
-    ``used (C, N)`` bool, the views that went into each point.
+    the mean confidence of the views used (0 where not triangulated) times the parallax
+    factor, and ``used (C, N)`` bool, the views that went into each point.
     """
     C = len(cams)
     uv = np.asarray(uv, dtype=np.float64)
@@ -139,6 +223,9 @@ def triangulate(
         uv = uv[:, None, :]
     if uv.shape[0] != C or uv.shape[-1] != 2:
         raise ValueError(f"uv must be (C={C}, N, 2), got {uv.shape}")
+    if not 0.0 <= min_parallax_deg <= full_parallax_deg < 180.0:
+        raise ValueError(f"need 0 <= min_parallax_deg ({min_parallax_deg}) <= full_parallax_deg "
+                         f"({full_parallax_deg}) < 180")
     N = uv.shape[1]
     w = np.ones((C, N)) if conf is None else np.asarray(conf, dtype=np.float64).reshape(C, N)
     w = np.where(np.isfinite(w), w, 0.0)
@@ -202,8 +289,15 @@ def triangulate(
             Xf = np.where(np.isfinite(Xg).all(-1, keepdims=True), Xg, Xf)
         xyz[sel] = Xf
     used = inl & np.isfinite(xyz).all(-1)[None]
+
+    # 4. parallax: the depth of nearly parallel rays is barely determined.
+    factor = np.ones(N)
+    if full_parallax_deg > 0:
+        q = _parallax_sin2(_information(Rt, f_px, xyz, used))
+        factor = _parallax_factor(q, min_parallax_deg, full_parallax_deg)
+        used &= (factor > 0)[None]
     n_used = used.sum(0)
-    conf_out = np.where(n_used >= min_views, np.where(used, w, 0).sum(0) / np.maximum(n_used, 1), 0.0)
+    conf_out = np.where(n_used >= min_views, np.where(used, w, 0).sum(0) / np.maximum(n_used, 1), 0.0) * factor
     xyz[n_used < min_views] = np.nan
     return xyz, conf_out, used
 
