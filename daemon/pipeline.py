@@ -644,6 +644,12 @@ class Pipeline:
         self._fov_models: dict = {}  # (camera, size) -> the field-of-view model of an uncalibrated camera
         fc = cfg.filter
         self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
+        self._kp_filter_frame: str | None = None
+        # the fusion's own tracking state, of the 3D keypoints (a set with enough confident
+        # points is good): the keypoint filter restarts on its loss by the fit's rule, but from
+        # the fused sets themselves, so that a lossless replay stays deterministic (the fit
+        # thread's state for a set is known only after the fusion has filtered the next ones)
+        self._kp_tracking = TrackingState(fc.lost_after_s)
         self._pose_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self._pose_filter_q: np.ndarray | None = None  # (24, 4) the filter's last input rotations
         self._jump_gate = JumpGate(fc.max_jump_m, fc.max_speed_mps, fc.jump_hold_frames) if fc.max_jump_m > 0 else None
@@ -1039,18 +1045,13 @@ class Pipeline:
         t_filter = 0.0
         if kp3d is not None and self.cfg.filter.enabled and self.cfg.filter.target == "keypoints":
             tf0 = time.perf_counter()
-            # a new frame, or the person gone for lost_after_s (as the tracking state decides a
-            # loss, here from the keypoints themselves, so that a lossless replay stays
-            # deterministic): the filter starts afresh, as the fitter and the pose filter do on
-            # reacquisition, instead of pulling the first frames back to where the person was
-            good = _n_good(kp3d.conf, self.cfg.fitting.min_conf) >= self.cfg.filter.min_tracked_keypoints
-            last = getattr(self, "_kp_filter_seen_ns", None)
-            gone = last is not None and kp3d.timestamp_ns - last > self.cfg.filter.lost_after_s * 1e9
-            if kp3d.frame != getattr(self, "_kp_filter_frame", None) or gone:
+            # a new frame, or the person lost (the keypoints' own tracking state): the filter
+            # starts afresh, as the fitter and the pose filter do, instead of pulling the first
+            # frames back to where the person was
+            if kp3d.frame != self._kp_filter_frame or self._kp_tracking.lost_at(kp3d.timestamp_ns):
                 self._kp_filter.reset()
                 self._kp_filter_frame = kp3d.frame
-            if good:
-                self._kp_filter_seen_ns = kp3d.timestamp_ns
+            self._kp_tracking.update(kp3d.timestamp_ns, _n_good(kp3d.conf, thr) >= min_kp)
             xyz = self._kp_filter(kp3d.xyz_m, kp3d.timestamp_ns, (kp3d.conf > 0)[:, None])
             xyz = np.where(np.isfinite(xyz), xyz, kp3d.xyz_m)
             kp3d = dataclasses.replace(kp3d, xyz_m=xyz)
@@ -1169,7 +1170,7 @@ class Pipeline:
             pose = None
             kp3d = item.kp3d
             if kp3d is not None and _n_good(kp3d.conf, thr) >= min_kp:
-                if self.tracking.state == "lost":
+                if self.tracking.lost_at(item.timestamp_ns):
                     self.fitter.reset()
                     self._pose_filter.reset()
                     self._pose_filter_q = None

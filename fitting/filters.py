@@ -14,7 +14,8 @@ would smear the jump over the next frames.
 :class:`TrackingState` turns "was there a good pose in this frame" into the
 state every sink receives with each pose: ``tracking``, ``lost`` (no good
 pose for ``lost_after_s``) and ``reacquired`` (the first good pose after a
-loss; the next one is ``tracking`` again).
+loss; the next one is ``tracking`` again); its :meth:`TrackingState.lost_at` is the one
+rule for "gone long enough that what came before is stale".
 """
 
 from __future__ import annotations
@@ -139,7 +140,10 @@ class TrackingState:
     ``update(t_ns, good) -> str | None``: the state to send with this frame's
     pose, or ``None`` while nothing has ever been tracked. A frame without a
     good pose keeps ``tracking`` until ``lost_after_s`` has passed since the
-    last good one (short dropouts are bridged), then ``lost``.
+    last good one (short dropouts are bridged), then ``lost``. The rule is
+    :meth:`lost_at`, judged on time alone: a good frame ``lost_after_s`` or more
+    after the last good one is ``reacquired`` also when no frame came in between
+    (a camera that went away and came back).
     """
 
     def __init__(self, lost_after_s: float = 0.5):
@@ -154,8 +158,21 @@ class TrackingState:
         self.losses = 0
         self.reacquisitions = 0
 
+    def lost_at(self, t_ns: int) -> bool:
+        """Whether the person counts as lost at ``t_ns``: something was tracked, and no
+        good frame came for ``lost_after_s`` (or the state already is ``lost``). A good
+        frame at ``t_ns`` is then a reacquisition, and what the last good frames left
+        behind (a warm start, a filter's state) is stale."""
+        if self._last_good_ns is None:
+            return False
+        return self.state == "lost" or (int(t_ns) - self._last_good_ns) * 1e-9 >= self.lost_after_s
+
     def update(self, t_ns: int, good: bool) -> str | None:
         self.frames += 1
+        lost = self.lost_at(t_ns)
+        if lost and self.state != "lost":
+            self.state = "lost"
+            self.losses += 1
         if good:
             self.good_frames += 1
             self._last_good_ns = int(t_ns)
@@ -164,12 +181,6 @@ class TrackingState:
                 self.reacquisitions += 1
             else:
                 self.state = "tracking"
-            return self.state
-        if self.state is None:
-            return None
-        if self.state != "lost" and (int(t_ns) - self._last_good_ns) * 1e-9 >= self.lost_after_s:
-            self.state = "lost"
-            self.losses += 1
         return self.state
 
     @property

@@ -129,6 +129,22 @@ def test_tracking_state_transitions():
     assert s.losses == 1 and s.reacquisitions == 1 and 0 < s.ratio < 1
 
 
+def test_tracking_state_loses_the_person_on_time_alone():
+    """lost_at is the one rule for "gone long enough": a good frame lost_after_s or more after
+    the last good one is a reacquisition even when no frame came in between (a camera that
+    went away and came back); before, it stayed "tracking" until a frame without a person."""
+    ms = 1_000_000
+    s = TrackingState(lost_after_s=0.5)
+    assert not s.lost_at(10_000 * ms)  # nothing tracked yet: nothing to lose
+    s.update(0, True)
+    assert not s.lost_at(499 * ms) and s.lost_at(500 * ms)
+    assert s.update(900 * ms, True) == "reacquired" and s.losses == 1 and s.reacquisitions == 1
+    assert s.update(1000 * ms, True) == "tracking"
+    # with frames in between: as before (the short dropout bridged, a frame at the limit lost)
+    assert s.update(1499 * ms, False) == "tracking" and s.update(1500 * ms, False) == "lost"
+    assert s.lost_at(1501 * ms) and s.update(1600 * ms, True) == "reacquired" and s.losses == 2
+
+
 def test_sanitize_keypoints_removes_nan():
     uv = np.ones((26, 2))
     uv[3] = np.nan
@@ -337,6 +353,48 @@ def test_keypoint_filter_smooths_world_points():
     assert rig is not None
     last_on, last_off = res_on[-1].kp3d.xyz_m, res_off[-1].kp3d.xyz_m
     assert not np.allclose(last_on, last_off)  # the moving pattern lags behind when filtered
+
+
+def test_every_stage_restarts_on_one_rule_after_a_silence():
+    """No frame at all for longer than lost_after_s (a camera that went away and came back):
+    the keypoint filter restarted on a gap rule of its own, but the tracking state waited for
+    a frame without a person, so the fitter and the pose filter went on from the pose before
+    the silence and the sinks heard "tracking". Now TrackingState.lost_at decides for all:
+    the first set back is "reacquired", the fitter restarts and the keypoints pass unfiltered."""
+    from daemon_fakes import FakeCamera
+
+    class Silent(FakeRig):  # frames 20..49 never come (0.6 s at 50 fps)
+        def open_camera(self, cfg, model=None):
+            cam = FakeCamera(self, cfg.name, model)
+            read = cam.read
+
+            def jumping(timeout):
+                if cam.seq == 20:
+                    cam.seq = 50
+                return read(timeout)
+
+            cam.read = jumping
+            return cam
+
+    runs = {}
+    for enabled in (True, False):
+        res, fitter = [], FakeFitter()
+        pipe = Pipeline(config(1, filter={"enabled": enabled, "lost_after_s": 0.5}),
+                        make_components(Silent(fps=50, n_frames=70, file_time=True), [FakeSink(queue_len=100)],
+                                        fitter),
+                        lossless=True, on_result=res.append)  # fmt: skip
+        pipe.start()
+        assert pipe.wait_done(5)
+        pipe.stop(2)
+        runs[enabled] = (res, fitter.resets)
+    (on, resets), (off, _) = runs[True], runs[False]
+    seqs = [r.seq for r in on]
+    i = [r.kp3d.timestamp_ns for r in on].index(50 * 20_000_000)  # the first set back
+    assert [r.tracking for r in on[i - 1:i + 2]] == ["tracking", "reacquired", "tracking"], seqs
+    assert resets == 1
+    assert np.array_equal(on[i].kp3d.xyz_m, off[i].kp3d.xyz_m)  # restarted: the raw keypoints
+    assert not np.array_equal(on[i + 2].kp3d.xyz_m, off[i + 2].kp3d.xyz_m)  # and filtering again
+    assert not np.array_equal(on[i - 1].kp3d.xyz_m, off[i - 1].kp3d.xyz_m)
 
 
 def test_estop_reaches_the_fanout():
