@@ -475,3 +475,49 @@ def test_the_cameras_of_one_take_loop_in_step(tmp_path):
     for s in mc:
         s.close()
     assert round((pts[6] - pts[0]) / 1e6, 1) == round(8 * 1000 / 60, 1)
+
+
+def _folder(path, n: int):
+    """An image folder of ``n`` flat 16x16 frames, frame i of grey level 20 i."""
+    import cv2
+
+    path.mkdir()
+    for i in range(n):
+        cv2.imwrite(str(path / f"{i:04d}.png"), np.full((16, 16, 3), i * 20, np.uint8))
+    return path
+
+
+def test_a_rig_loops_alike_on_a_timeline_of_its_own_and_on_the_shared_one(tmp_path):
+    """sync_timelines (``mocapd record``, the API) and the shared timeline (the daemon's and
+    replay's sources, each opened by its own worker, meet there) are one mechanism: the same
+    rig read in the same order gets the same timestamps. They were two, and the measured
+    length of a pass, which replaces the announced one, reached only the shared timeline:
+    through sync_timelines a video that announced a frame too many, the rig's longest, left
+    a one-frame hole at every wrap, and so did every camera wrapping with it."""
+    from mocapd.drivers.cameras import sync_timelines
+
+    v = _write_video(tmp_path / "v.avi", 10, 10.0, 20)
+    cfgs = [CameraConfig(name="v", kind="video", path=str(v), realtime=False, loop=True, fps=10),
+            CameraConfig(name="b", kind="images", path=str(_folder(tmp_path / "b", 8)), realtime=False,
+                         loop=True, fps=10)]  # fmt: skip
+
+    def pts(sync: bool, interleaved: bool) -> dict[str, list[int]]:
+        srcs = [open_camera(c) for c in cfgs]
+        for s in srcs:
+            s.open()
+        srcs[0].frame_count += 1  # the container announces 11 frames
+        if sync:
+            sync_timelines(srcs)
+        got = {s.name: [] for s in srcs}
+        order = [s for _ in range(20) for s in srcs] if interleaved else [s for s in srcs for _ in range(20)]
+        for s in order:
+            got[s.name].append(s.read(1.0).meta["pts_ns"] // 1_000_000)
+        for s in srcs:
+            s.close()
+        return got
+
+    for interleaved in (False, True):
+        assert pts(True, interleaved) == pts(False, interleaved), interleaved
+    got = pts(True, False)
+    assert got["v"] == list(range(0, 2000, 100))  # wrapped at its measured end, 1 s
+    assert got["b"] == [*range(0, 800, 100), *range(1000, 1800, 100), *range(2000, 2400, 100)]

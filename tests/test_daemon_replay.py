@@ -598,3 +598,36 @@ def test_the_keypoint_filter_restarts_when_the_person_is_reacquired(tmp_path):
     assert np.array_equal(on.results[i].kp3d.xyz_m, off.results[i].kp3d.xyz_m)
     # and the filter works again after it (the next frames are smoothed, not raw)
     assert not np.array_equal(on.results[i + 2].kp3d.xyz_m, off.results[i + 2].kp3d.xyz_m)
+
+
+def test_replay_loops_a_rig_as_sync_timelines_does(tmp_path):
+    """The daemon's and replay's sources meet on the shared file timeline, ``mocapd record``'s
+    through sync_timelines: one timeline mechanism, so a looping rig replays with the
+    timestamps its sources give when read on a timeline of their own (the 8-frame camera
+    waits at each wrap for the 10-frame one)."""
+    import cv2
+
+    from mocapd.daemon.config import validate_dict
+    from mocapd.drivers.cameras import open_camera, sync_timelines
+
+    cams = []
+    for name, n in (("a", 10), ("b", 8)):
+        (tmp_path / name).mkdir()
+        for i in range(n):
+            cv2.imwrite(str(tmp_path / name / f"{i:04d}.png"), np.full((24, 32, 3), i * 20, np.uint8))
+        cams.append({"name": name, "kind": "images", "path": str(tmp_path / name), "fps": 10,
+                     "realtime": False, "loop": True})  # fmt: skip
+    cfg = validate_dict({"cameras": cams, "recording": {"enabled": False}, "outputs": []}, "<test>")
+    run, err = _in_thread(lambda: run_replay(cfg, fast=True, max_frames=20,
+                                             components=_real_video_components(FakeRig())), 60)  # fmt: skip
+    assert err is None
+    replayed = {n: [r.keypoints[n].timestamp_ns for r in run.results if r.keypoints.get(n) is not None]
+                for n in "ab"}  # fmt: skip
+    srcs = [open_camera(c).open() for c in cfg.cameras]
+    sync_timelines(srcs)
+    alone = {s.name: [s.read(1.0).meta["pts_ns"] for _ in range(20)] for s in srcs}
+    for s in srcs:
+        s.close()
+    last = run.results[-1].timestamp_ns  # (the first 20 frame sets)
+    assert replayed == {n: [t for t in alone[n] if t <= last] for n in "ab"}
+    assert replayed["b"][8] == 1_000_000_000 and len(replayed["a"]) == 20

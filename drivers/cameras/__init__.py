@@ -55,22 +55,19 @@ def open_camera(cfg: CameraConfig, camera_model: CameraModel | None = None, *, s
 
 
 def sync_timelines(sources, epoch_ns: int | None = None) -> int:
-    """Give every file-like source (video, images, mcap, synthetic, fake) one shared
-    timeline start, so their frames of the same instant carry the same timestamp, and
-    (``loop``) one loop length, the longest source's. Call after opening and before the
-    first read; returns the epoch (monotonic ns)."""
+    """Put every file-like source (video, images, mcap, synthetic, fake) on one new timeline
+    (:class:`mocapd.drivers.cameras.files.Timeline`): one start, so their frames of the same
+    instant carry the same timestamp, and (``loop``) one loop length, the longest source's.
+    Call after opening and before the first read; returns the epoch (monotonic ns)."""
     import time
 
+    from mocapd.drivers.cameras.files import Timeline
+
     epoch = time.monotonic_ns() if epoch_ns is None else int(epoch_ns)
+    timeline = Timeline(epoch)
     for s in sources:
-        if hasattr(s, "set_epoch"):
-            s.set_epoch(epoch)
-    # looping sources wrap together, each loop the longest one's length (where all are known)
-    loopers = [s for s in sources if hasattr(s, "span_ns") and getattr(s.cfg, "loop", False)]
-    spans = [s.span_ns() for s in loopers]
-    if len(loopers) > 1 and all(spans):
-        for s in loopers:
-            s.loop_span_ns = max(spans)
+        if hasattr(s, "join_timeline"):
+            s.join_timeline(timeline)
     return epoch
 
 

@@ -2,15 +2,16 @@
 
 Both play on a timeline ``t0 + pts``: ``t0`` is the host monotonic time of the
 first frame (shared by all file-like sources open at the same time, see
-``_SharedEpoch``), ``pts`` the frame's time in the file (a video's own frame times
+:class:`Timeline`), ``pts`` the frame's time in the file (a video's own frame times
 when the container gives them, else index / fps). With
 ``realtime = true`` a frame is delivered when its time comes (the recorded
 timing); with ``realtime = false`` as fast as the reader asks, still stamped
 on the same timeline, so several files of one take stay in step for the
 frame grouper. ``loop = true`` starts again at the end and keeps the timeline
-running; the sources of one rig (``sync_timelines``) wrap together, every loop the length
-of the longest of them (``span_ns``), so a camera one frame short of the others stays in
-step instead of running a frame ahead after each wrap.
+running; the sources of one timeline (one rig: ``sync_timelines``, or open together) wrap
+together, every loop the length of the longest of them (``span_ns``, then the measured
+one), so a camera one frame short of the others stays in step instead of running a frame
+ahead after each wrap.
 
 A file that is missing or does not decode (not a video, cut off before its index, no
 frame decodes) fails ``open()`` at once with DeviceNotAvailable (``retry_open`` is
@@ -38,56 +39,70 @@ IMAGE_SUFFIXES = cv2_capture.IMAGE_SUFFIXES
 log = logging.getLogger("mocapd.cameras")
 
 
-class _SharedEpoch:
-    """One timeline for the file-like sources that are open at the same time.
+class Timeline:
+    """One file timeline: the epoch its sources stamp their frames from (frame time = epoch +
+    pts) and its loop length, the longest of its looping sources (each with the length it
+    announces, ``span_ns``, until the end of its first pass has measured it; a source whose
+    length is not known before it plays counts for none).
 
-    The first of them to read sets the epoch; the others join it, so the frames of
-    one instant of a take carry one timestamp however far apart the sources were
-    started (a late one catches up). When the last of them closes, the next
-    source starts a new timeline. ``set_epoch`` overrides it per source."""
+    The sources of one rig are on one either way: :func:`mocapd.drivers.cameras.sync_timelines`
+    puts them on a new one with a given epoch before they read (the rig is the list it was
+    given: a source that closes still counts); a source that was given none (the daemon's and
+    replay's, each opened by its own worker) joins :data:`SHARED` at its first frame, the
+    timeline of the sources open together: the first of them sets its epoch from that frame
+    (a late one catches up), one that closes leaves it, and it starts afresh when the last of
+    them has closed."""
 
-    _lock = threading.Lock()
-    _members: set[int] = set()
-    _epoch: int | None = None
-    _spans: dict[int, int] = {}  # looping members: their length (span_ns), for one loop length
+    def __init__(self, epoch_ns: int | None = None):
+        self._lock = threading.Lock()
+        self._open_together = epoch_ns is None  # (SHARED) sources count while they are open
+        self._epoch = None if epoch_ns is None else int(epoch_ns)
+        self._members: set[int] = set()
+        self._spans: dict[int, int] = {}  # looping members: their length
 
-    @classmethod
-    def join(cls, src, first_pts_ns: int, span_ns: int | None = None) -> int:
-        with cls._lock:
-            if cls._epoch is None:
-                cls._epoch = time.monotonic_ns() - first_pts_ns
-            cls._members.add(id(src))
-            if span_ns:
-                cls._spans[id(src)] = int(span_ns)
-            return cls._epoch
+    def join(self, src, first_pts_ns: int = 0) -> int:
+        """Put ``src`` on this timeline (with its announced length when it loops); returns the
+        epoch, set now (this frame ``first_pts_ns`` is due now) when there is none yet."""
+        span = src.span_ns() if src.cfg.loop else None
+        with self._lock:
+            if self._epoch is None:
+                self._epoch = time.monotonic_ns() - first_pts_ns
+            self._members.add(id(src))
+            if span:
+                self._spans[id(src)] = int(span)
+            return self._epoch
 
-    @classmethod
-    def measured(cls, src, span_ns: int) -> None:
-        """A looping member's own length, measured at the end of its first pass: it replaces
-        the announced one (a container's frame count is an estimate)."""
-        with cls._lock:
-            if id(src) in cls._spans:
-                cls._spans[id(src)] = int(span_ns)
+    def wrap(self, src, offset_ns: int, end_ns: int, first: bool) -> int:
+        """``src`` ended a pass at ``end_ns`` (its last frame's pts + one frame period) that
+        started at ``offset_ns``: where the next pass starts, one loop length on, never before
+        this end (a source longer than it announced). The first pass's end is the source's
+        measured length and replaces the announced one (a container's frame count is an
+        estimate), so a source alone wraps at its own end."""
+        with self._lock:
+            if first and id(src) in self._spans:
+                self._spans[id(src)] = int(end_ns)
+            span = max(self._spans.values(), default=None)
+        return end_ns if span is None else max(offset_ns + span, end_ns)
 
-    @classmethod
-    def loop_span(cls) -> int | None:
-        """The longest length of the looping sources on this timeline (None: none known)."""
-        with cls._lock:
-            return max(cls._spans.values(), default=None)
+    def leave(self, src) -> None:
+        if not self._open_together:
+            return
+        with self._lock:
+            self._members.discard(id(src))
+            self._spans.pop(id(src), None)
+            if not self._members:
+                self._epoch = None
 
-    @classmethod
-    def leave(cls, src) -> None:
-        with cls._lock:
-            cls._members.discard(id(src))
-            cls._spans.pop(id(src), None)
-            if not cls._members:
-                cls._epoch = None
+
+#: the timeline of the file-like sources that were given none, open at the same time
+SHARED = Timeline()
 
 
 class _TimelineSource(CameraSource):
     """Shared pacing of finite sources: subclasses give ``_next_image() -> (img, pts_ns, meta)``
-    and raise EndOfStream at their end (``_rewind()`` starts again). The timeline is the
-    shared one of the sources open together, unless :meth:`set_epoch` gives another."""
+    and raise EndOfStream at their end (``_rewind()`` starts again). The timeline is
+    :data:`SHARED`, the one of the sources open together, unless :meth:`join_timeline` gives
+    another."""
 
     detect_identical_frames = False  # a file may repeat a frame on purpose
 
@@ -95,24 +110,24 @@ class _TimelineSource(CameraSource):
         super().__init__(cfg, camera_model)
         #: why the source ended before the end its file announces (None: it did not)
         self.incomplete: str | None = None
-        self._t0: int | None = None
+        self._timeline: Timeline | None = None
+        self._t0 = 0  # the timeline's epoch
         self._loop_offset_ns = 0
         self._last_pts_ns = 0
-        #: one loop's length on the rig's shared timeline (None: this source's own length)
-        self.loop_span_ns: int | None = None
-        self._on_shared_epoch = False
         self._pending: RawFrame | None = None
         self.loops = 0
 
-    def set_epoch(self, epoch_ns: int) -> None:
-        """Put this source on a shared timeline (frame time = ``epoch_ns + pts``); call
-        before the first read. :func:`mocapd.drivers.cameras.sync_timelines` does it
-        for all the sources of one rig, so several files of one take stay in step."""
-        self._t0 = int(epoch_ns)
+    def join_timeline(self, timeline: Timeline) -> None:
+        """Put this source on ``timeline`` (instead of :data:`SHARED`); call after opening and
+        before the first read. :func:`mocapd.drivers.cameras.sync_timelines` does it for all
+        the sources of one rig, so several files of one take stay in step."""
+        self._timeline = timeline
+        self._t0 = timeline.join(self)
 
     def close(self) -> None:
         super().close()
-        _SharedEpoch.leave(self)
+        if self._timeline is not None:
+            self._timeline.leave(self)
 
     def span_ns(self) -> int | None:
         """The source's length in time (its last frame's pts + one frame period), where it is
@@ -138,27 +153,19 @@ class _TimelineSource(CameraSource):
             except EndOfStream:
                 if not self.cfg.loop:
                     raise
-                # the rig's loop: every looping source of one timeline wraps with the longest of
-                # them (sync_timelines gives the span; the daemon's sources, each opened by its
-                # own worker, meet in _SharedEpoch); never before this source's own end (a file
-                # one frame longer than its container announced)
-                own = self._last_pts_ns + self._frame_period_ns()
-                if self._on_shared_epoch and self.loops == 0:
-                    _SharedEpoch.measured(self, own)  # (a single camera then wraps at its own end)
-                span = self.loop_span_ns if self.loop_span_ns is not None else (
-                    _SharedEpoch.loop_span() if self._on_shared_epoch else None)
-                if span is not None:
-                    self._loop_offset_ns = max(self._loop_offset_ns + span, own)
-                else:
-                    self._loop_offset_ns = own
+                # the rig's loop: the looping sources of one timeline wrap together
+                end = self._last_pts_ns + self._frame_period_ns()
+                tl = self._timeline
+                self._loop_offset_ns = end if tl is None else tl.wrap(self, self._loop_offset_ns, end,
+                                                                      self.loops == 0)  # fmt: skip
                 self.loops += 1
                 self._rewind()
                 img, pts, meta = self._next_image()
             pts += self._loop_offset_ns
             self._last_pts_ns = pts
-            if self._t0 is None:
-                self._t0 = _SharedEpoch.join(self, pts, self.span_ns() if self.cfg.loop else None)
-                self._on_shared_epoch = True
+            if self._timeline is None:
+                self._timeline = SHARED
+                self._t0 = SHARED.join(self, pts)
             meta = {**meta, "pts_ns": pts}
             self._pending = RawFrame(img, self._t0 + pts, None, None, meta)
         raw = self._pending
