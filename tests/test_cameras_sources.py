@@ -521,3 +521,22 @@ def test_a_rig_loops_alike_on_a_timeline_of_its_own_and_on_the_shared_one(tmp_pa
     got = pts(True, False)
     assert got["v"] == list(range(0, 2000, 100))  # wrapped at its measured end, 1 s
     assert got["b"] == [*range(0, 800, 100), *range(1000, 1800, 100), *range(2000, 2400, 100)]
+
+
+def test_the_known_lengths_of_a_rig_wrap_together_beside_an_unknown_one(tmp_path):
+    """A looping source whose length is not known before it plays (an MCAP without a summary)
+    made sync_timelines give up the rig's loop length altogether, so its other cameras each
+    wrapped at their own end again (the 8-frame one a frame set ahead of the 10-frame one
+    after every wrap); on the shared timeline they kept wrapping together. Now both: the
+    known lengths make the loop, and the unknown one wraps with it, never before its end."""
+    from mocapd.drivers.cameras import sync_timelines
+
+    srcs = [open_camera(CameraConfig(name=n, kind="images", path=str(_folder(tmp_path / n, k)),
+                                     realtime=False, loop=True, fps=10)).open()
+            for n, k in (("a", 10), ("b", 8), ("u", 5))]  # fmt: skip
+    srcs[2].span_ns = lambda: None
+    sync_timelines(srcs)
+    got = {s.name: [s.read(1.0).meta["pts_ns"] // 1_000_000 for _ in range(12)] for s in srcs}
+    for s in srcs:
+        s.close()
+    assert got["a"][10] == got["b"][8] == got["u"][5] == 1000 and got["u"][10] == 2000
