@@ -8,7 +8,10 @@ consensus over view pairs (an exhaustive RANSAC: C ≤ ~10 cameras gives at most
 scored by how many views reproject within the outlier threshold and by their
 weighted error; the best pair's inliers are solved again with every inlier
 view, and a few Gauss-Newton steps then minimise the weighted reprojection
-error itself. Everything is batched over the N points.
+error itself. Each inlier view is then judged at that final point (with four or more
+views by its deletion residual, see :func:`_deletion_error_px`, else by its reprojection
+error): the worst one beyond the threshold is dropped and the point solved again, until
+none is. Everything is batched over the N points.
 
 Depth needs parallax: rays that are nearly parallel (two cameras close together, a
 point far away, all but two close views rejected) meet anywhere along their length, and
@@ -39,6 +42,12 @@ DEFAULT_ERROR_FRAC = 0.03  # outlier threshold as a fraction of the longer image
 # 11 mm/px at 15 deg and 55 mm/px at 3 deg (5 px of noise: 5.5 cm and 27 cm, a forearm).
 DEFAULT_FULL_PARALLAX_DEG = 15.0
 DEFAULT_MIN_PARALLAX_DEG = 3.0
+# From this many inlier views on, a view is judged by its deletion residual (see
+# _deletion_error_px); with fewer, by its reprojection error from the final point. With
+# three, leaving one out leaves a pair that checks itself only across its epipolar lines,
+# so which of the three is off is often a guess: on the Pose2Sim demo (cam01-03, held-out
+# cam04) judging three views so made the held-out error worse (mean 28.3 -> 28.9 px).
+DELETION_MIN_VIEWS = 4
 
 
 def undistort_views(cams: list[CameraModel], uv_px: np.ndarray) -> np.ndarray:
@@ -100,7 +109,7 @@ def _residuals_px(Rt: np.ndarray, f_px: np.ndarray, xyz: np.ndarray, xn: np.ndar
 def _jacobian(Rt: np.ndarray, xyz: np.ndarray):
     """Normalised projections p (C, N, 2) of xyz (N, 3) and their Jacobians d p / d X (C, N, 2, 3)."""
     R = Rt[:, :, :3]
-    Xc = np.einsum("cij,nj->cni", R, xyz) + Rt[:, None, :, 3]
+    Xc = xyz[None] @ np.swapaxes(R, 1, 2) + Rt[:, None, :, 3]
     z = Xc[..., 2]
     z_safe = np.where(np.abs(z) < 1e-9, 1e-9, z)
     p = Xc[..., :2] / z_safe[..., None]
@@ -110,7 +119,7 @@ def _jacobian(Rt: np.ndarray, xyz: np.ndarray):
     J_c[..., 1, 1] = 1 / z_safe
     J_c[..., 0, 2] = -p[..., 0] / z_safe
     J_c[..., 1, 2] = -p[..., 1] / z_safe
-    return p, np.einsum("cnab,cbk->cnak", J_c, R)
+    return p, J_c @ R[:, None]
 
 
 def _information(Rt: np.ndarray, f_px: np.ndarray, xyz: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -119,9 +128,8 @@ def _information(Rt: np.ndarray, f_px: np.ndarray, xyz: np.ndarray, mask: np.nda
     confidences are not a noise model and are left out). Zero where xyz is not finite."""
     fin = np.isfinite(xyz).all(-1)
     _, J = _jacobian(Rt, np.where(fin[:, None], xyz, 0.0))
-    m = mask & fin[None] & np.isfinite(J).all((-1, -2))
-    J = np.where(m[..., None, None], J * f_px[:, None, None, None], 0.0)
-    return np.einsum("cnak,cnal->nkl", J, J)
+    J = J * np.where(mask & fin[None], f_px[:, None], 0.0)[..., None, None]
+    return (np.swapaxes(J, -1, -2) @ J).sum(0)
 
 
 def _parallax_sin2(H: np.ndarray) -> np.ndarray:
@@ -186,6 +194,41 @@ def _gauss_newton(Rt, xn, w, xyz, iters: int):
     return xyz
 
 
+def _deletion_error_px(Rt, f_px, xn, w, xyz):
+    """(C, N) each view's error from the point xyz (N, 3) that the views w (C, N) > 0 give
+    (weighted least squares), corrected for the pull the view itself has on that point.
+
+    A view's reprojection error from a solution it is part of understates how far off it is:
+    with four views the point moves about a quarter of the way towards a bad one, so a view
+    1.3 times the threshold off reprojects within it (and a pair of it and a good view can
+    win the pair consensus by putting every view within the threshold). Its error from the
+    point the others alone would give overstates it where the others see poorly (two of
+    them facing each other: their depth, which the view's error then sets, projects into
+    it at several times their pixel noise). Between the two, the deletion residual
+    d_v^2 = r_v^T (I - H_vv)^-1 r_v, r_v the view's residual (pixels) and H_vv its 2x2
+    block of the (weighted) hat matrix, its leverage: to first order, by how much leaving
+    the view out lowers the weighted sum of squared reprojection errors of all the views,
+    in the view's own pixels (divided by its weight squared). A good view's d_v has the
+    spread of its own pixel noise whatever the geometry. An error that only one other view
+    can witness (for the rest it is depth) counts as a disagreement of two views, neither
+    to blame: 1/sqrt(2) of it; a direction only the view itself determines (leverage 1)
+    cannot show an error and is not counted.
+    """
+    p, J = _jacobian(Rt, xyz)  # (C, N, 2), (C, N, 2, 3)
+    J = J * f_px[:, None, None, None]  # pixels per metre
+    r = np.nan_to_num((p - xn) * f_px[:, None, None])  # (C, N, 2) pixels
+    ww = np.where(w > 0, w, 0.0) ** 2
+    Jt = np.swapaxes(J, -1, -2)
+    H = (Jt @ (J * ww[..., None, None])).sum(0) + 1e-12 * np.eye(3)
+    hat = ww[..., None, None] * (J @ np.linalg.inv(H)[None] @ Jt)  # (C, N, 2, 2)
+    mu, U = np.linalg.eigh(np.eye(2) - hat)
+    proj = np.einsum("cnab,cna->cnb", U, r)  # r in the eigenbasis
+    keep = mu > 1e-6  # a direction the view alone determines cannot show its error
+    d2 = np.where(keep, proj**2 / np.where(keep, mu, 1.0), 0.0).sum(-1)
+    z = (np.einsum("cij,nj->cni", Rt[:, :, :3], xyz) + Rt[:, None, :, 3])[..., 2]
+    return np.where(z > 0, np.sqrt(d2), np.inf)
+
+
 def triangulate(
     cams: list[CameraModel],
     uv: np.ndarray,
@@ -203,7 +246,9 @@ def triangulate(
     uv: (C, N, 2) distorted pixels; NaN = not seen.
     conf: (C, N) confidence in [0, 1] (None = all 1); a view with conf ≤ min_conf is unused.
     min_views: fewer consistent views than this → the point is NaN with confidence 0.
-    max_error_px: a view whose reprojection error exceeds this is an outlier; None =
+    max_error_px: a view whose reprojection error exceeds this is an outlier (at the final
+        point; with four or more views its deletion residual, the error corrected for the
+        pull the view has on the point: see _deletion_error_px); None =
         3 % of each camera's longer image side (58 px at 1920, 19 px at 640: body
         keypoint noise grows with the image, a fixed number fits no rig).
     refine_iters: Gauss-Newton steps on the weighted reprojection error after the DLT.
@@ -276,18 +321,40 @@ def triangulate(
             best_cost = np.where(better, cost, best_cost)
             best_inl[:, better] = il[:, better]
         inl[:, idx] = best_inl
+
     enough = inl.sum(0) >= min_views
     inl &= enough[None]
 
-    # 3. final weighted solve on the inliers, then Gauss-Newton.
-    wi = np.where(inl, w, 0.0)
-    if enough.any():
-        sel = np.flatnonzero(enough)
-        Xf = _dlt(Rt, xn[:, sel], wi[:, sel])
+    # 3. final weighted solve on the inliers, then Gauss-Newton; then each inlier view is
+    # judged at the final point: a view whose deletion residual (_deletion_error_px; with two
+    # views, its reprojection error) exceeds the threshold is no inlier. The worst such view
+    # of a point is dropped and the point solved again, until every view passes.
+    todo = enough.copy()
+    for _ in range(C):  # a drop leaves >= 2 views at most C - 2 times
+        sel = np.flatnonzero(todo)
+        if sel.size == 0:
+            break
+        wi = np.where(inl[:, sel], w[:, sel], 0.0)
+        Xf = _dlt(Rt, xn[:, sel], wi)
         if refine_iters > 0:
-            Xg = _gauss_newton(Rt, xn[:, sel], wi[:, sel], Xf, refine_iters)
+            Xg = _gauss_newton(Rt, xn[:, sel], wi, Xf, refine_iters)
             Xf = np.where(np.isfinite(Xg).all(-1, keepdims=True), Xg, Xf)
         xyz[sel] = Xf
+        fin = np.isfinite(Xf).all(-1)
+        e, zz = _residuals_px(Rt, f_px, np.where(fin[:, None], Xf, 0.0), xn[:, sel])
+        e = np.where(zz > 0, e, np.inf)
+        many = wi.astype(bool).sum(0) >= DELETION_MIN_VIEWS
+        if many.any():
+            e[:, many] = _deletion_error_px(Rt, f_px, xn[:, sel[many]], wi[:, many], np.where(fin[many, None], Xf[many], 0.0))
+        s = np.where(inl[:, sel], np.nan_to_num(e, nan=np.inf) / thr, -np.inf)
+        worst = np.argmax(s, axis=0)
+        out = fin & (s[worst, np.arange(sel.size)] > 1)
+        inl[worst[out], sel[out]] = False
+        todo[:] = False
+        todo[sel[out]] = inl[:, sel[out]].sum(0) >= min_views
+        enough[sel[out]] = todo[sel[out]]
+        xyz[sel[out]] = np.nan
+    inl &= enough[None]
     used = inl & np.isfinite(xyz).all(-1)[None]
 
     # 4. parallax: the depth of nearly parallel rays is barely determined.

@@ -146,3 +146,75 @@ def test_parallax_settings_are_checked():
     cams = pair_rig(1.0)
     with pytest.raises(ValueError, match="parallax"):
         triangulate(cams, _project(cams, TARGET), None, full_parallax_deg=2.0, min_parallax_deg=5.0)
+
+
+# ------------------------------------------------- a view 1.3 times the threshold off
+def _ring(n):
+    """n cameras on a 3 m circle around TARGET, 1.6 m high (a mocap rig), no distortion."""
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False) + 0.2
+    return [_cam(f"cam{i}", [3.0 * np.cos(t), 1.6, 3.0 * np.sin(t)]) for i, t in enumerate(a)]
+
+
+def _offset(uv, view, k, deg):
+    """uv with one view moved k times the outlier threshold (3 % of 1920 px) in the image
+    directions deg (one per point; 90 = up/down)."""
+    a = np.radians(deg)
+    out = uv.copy()
+    out[view] += k * 0.03 * 1920 * np.stack([np.cos(a), np.sin(a)], -1)
+    return out
+
+
+@pytest.mark.parametrize("n_cams", [4, 5])
+def test_view_beyond_the_threshold_is_dropped(n_cams):
+    """One view 1.3 times the outlier threshold (57.6 px) from where the point is, in a
+    direction the other views see: not used, and the point is where the others put it. It
+    used to be kept: the solve with all views moves about a quarter of the way towards it,
+    so it reprojected within the threshold of the point it had pulled (0.95 times it)."""
+    cams = _ring(n_cams)
+    rng = np.random.default_rng(1)
+    X = TARGET + rng.uniform(-0.3, 0.3, (24, 3))
+    deg = np.r_[np.linspace(60, 120, 12), np.linspace(240, 300, 12)]
+    xyz, _, used = triangulate(cams, _offset(_project(cams, X), 1, 1.3, deg), None)
+    assert not used[1].any() and used[[i for i in range(n_cams) if i != 1]].all()
+    np.testing.assert_allclose(xyz, X, atol=1e-6)  # the others are exact here
+    # the threshold still means pixels: a view 0.8 times it off is kept
+    _, _, used = triangulate(cams, _offset(_project(cams, X), 1, 0.8, np.linspace(0, 360, 24)), None)
+    assert used.all()
+
+
+def test_an_error_only_one_other_view_witnesses_counts_as_a_two_view_disagreement():
+    """Four cameras in a ring: a horizontal error of cam1 is seen only by the camera facing it
+    (for the two others it is depth, and they face each other too), so it is a disagreement
+    between two views that neither can be blamed for, judged as two views are: by how much
+    leaving the view out lowers the squared reprojection errors, 1/sqrt(2) of the 1.3
+    thresholds of disagreement, 0.92 (kept). At 1.6 thresholds it is 1.13: dropped."""
+    cams = _ring(4)
+    X = np.repeat(TARGET[None], 2, axis=0)
+    deg = np.array([0.0, 180.0])
+    _, _, used = triangulate(cams, _offset(_project(cams, X), 1, 1.3, deg), None)
+    assert used.all()
+    xyz, _, used = triangulate(cams, _offset(_project(cams, X), 1, 1.6, deg), None)
+    assert not used[1].any() and used[[0, 2, 3]].all()
+    np.testing.assert_allclose(xyz, X, atol=1e-6)
+
+
+def test_no_view_used_lies_beyond_the_threshold_of_the_point_returned():
+    """Whatever the consensus chose, a view farther than the threshold from the final point
+    (projected here with the camera model, independently) is not counted as used: the inlier
+    test used to be made before the final solve moved the point."""
+    rng = np.random.default_rng(2)
+    thr = 0.03 * 1920
+    for n_cams in (3, 4):  # (with 3, the error from the final point decides; with 4, see above)
+        cams = _ring(n_cams)
+        X = TARGET + rng.uniform(-0.4, 0.4, (300, 3))
+        uv = _project(cams, X) + rng.normal(0, 6.0, (n_cams, 300, 2))
+        k = rng.uniform(0.9, 2.0, 300)
+        a = rng.uniform(0, 2 * np.pi, 300)
+        v = rng.integers(0, n_cams, 300)
+        uv[v, np.arange(300)] += (k * thr)[:, None] * np.stack([np.cos(a), np.sin(a)], -1)
+        conf = rng.uniform(0.4, 1.0, (n_cams, 300))
+        xyz, _, used = triangulate(cams, uv, conf)
+        for c, cam in enumerate(cams):
+            m = used[c]
+            e = np.linalg.norm(cam.project(xyz[m]) - uv[c, m], axis=1)
+            assert e.max() < thr, (n_cams, c, e.max())
