@@ -57,6 +57,10 @@ SCHEMA = "mocapd.pose/1"
 # client gets every pose as long as the pose interval exceeds its round trip time / IN_FLIGHT
 # (8 poses per 133 ms RTT at 60 Hz).
 IN_FLIGHT = 8
+# A client that does not answer the closing handshake is dropped after this (websockets' own
+# default, 10 s, is longer than the sink's stop budget: a reload left the old server thread and
+# its loop behind for 10 s per client that had stopped reading)
+CLOSE_TIMEOUT_S = 1.0
 
 
 def _num(x: float, nd: int = 6):
@@ -88,11 +92,13 @@ def pose_message(pose) -> str:
 
 
 class _Client:
-    def __init__(self) -> None:
+    def __init__(self, ws=None) -> None:
+        self.ws = ws
         self.latest: str | None = None
         self.event = asyncio.Event()
         self.sent = 0
         self.skipped = 0
+        self.blocked = False  # waiting for the client (its pongs, or room to send): a stalled one, for ever
 
 
 class WebSocketSink(EventSink):
@@ -134,16 +140,21 @@ class WebSocketSink(EventSink):
         self._stopped = asyncio.get_running_loop().create_future()
         try:
             async with serve(self._handler, self.host, self.port, process_request=process_request,
-                             max_queue=4) as server:
+                             max_queue=4, close_timeout=CLOSE_TIMEOUT_S) as server:
                 self.port = server.sockets[0].getsockname()[1]
                 ready.set()
                 await self._stopped
+                # a client that stopped reading holds its handler (and so the server's close) in
+                # its wait: drop it now, so the sink stops within its budget
+                for c in list(self._clients):
+                    if c.blocked and (tr := getattr(c.ws, "transport", None)) is not None:
+                        tr.abort()
         except OSError as e:
             err.append(e)
             ready.set()
 
     async def _handler(self, ws) -> None:
-        c = _Client()
+        c = _Client(ws)
         self._clients.add(c)
         self.connections += 1
         unacked: deque = deque()  # pong futures of the pings sent after this client's poses
@@ -155,15 +166,19 @@ class WebSocketSink(EventSink):
                 while unacked and unacked[0].done():
                     unacked.popleft()
                 if len(unacked) >= IN_FLIGHT:  # the window is full: wait for the client's library
+                    c.blocked = True
                     await unacked.popleft()  # a pong acknowledges its ping and all earlier ones
+                    c.blocked = False
                     while unacked and unacked[0].done():
                         unacked.popleft()
                 if self._closing:
                     break
                 msg, c.latest = c.latest, None  # taken after the wait: the newest pose goes out
                 if msg is not None:
+                    c.blocked = True
                     await ws.send(msg)
                     unacked.append(await ws.ping())
+                    c.blocked = False
                     c.sent += 1
         except Exception as e:  # ConnectionClosed and friends: this client is gone, the others go on
             log.debug("websocket client left: %s", e)
@@ -186,11 +201,14 @@ class WebSocketSink(EventSink):
             raise DeviceNotAvailable("the websockets library is not installed") from e
         ready, err = threading.Event(), []
         self._closing = False
-        self._loop = asyncio.new_event_loop()
+        self._loop = loop = asyncio.new_event_loop()
 
         def main():
-            asyncio.set_event_loop(self._loop)
-            self._loop.run_until_complete(self._serve(ready, err))
+            asyncio.set_event_loop(loop)
+            try:
+                loop.run_until_complete(self._serve(ready, err))
+            finally:  # (a server that ended after _close gave up waiting still frees its fds)
+                loop.close()
 
         self._ws_thread = threading.Thread(target=main, name=f"ws-{self.name}", daemon=True)
         self._ws_thread.start()
