@@ -77,6 +77,24 @@ def setup_service_logging(level: str = "info", verbose: bool = False) -> None:
     root.setLevel(logging.DEBUG if verbose else getattr(logging, level.upper(), logging.INFO))
 
 
+def release_freed_memory() -> bool:
+    """Collect the cycles a replaced pipeline left and hand the heap the C allocator then holds
+    free back to the OS (glibc's ``malloc_trim``; False where there is none). A reload frees a
+    whole pipeline at once (model sessions, decoder and frame buffers: hundreds of MB), and
+    glibc keeps such memory mapped in its arenas: the daemon's RSS grew ~180 MB per SIGHUP
+    and was not reused (bench/soak.py, reloads every 30 s: 0.46 GB to 2 GB in 4 minutes)."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        trim = ctypes.CDLL(None).malloc_trim
+    except (OSError, AttributeError):  # not glibc
+        return False
+    trim(0)
+    return True
+
+
 class _RegistryProxy:
     """A collector that serves the *current* pipeline's metrics (survives reloads; each new
     pipeline's counters and histograms go on from the one it replaced: ``carry_over``)."""
@@ -477,7 +495,9 @@ class Service:
             self.reload_failures += 1
             log.error("reload failed (%s): restarting with the previous config", e)
             self.pipeline = self._build(self.cfg)
+            release_freed_memory()
             return False
+        release_freed_memory()  # the replaced pipeline's memory, back to the OS
         self.reloads += 1
         return True
 

@@ -70,3 +70,81 @@ def test_websocket_sink_with_a_stalled_client_stops_within_its_budget():
             c.close()
         s.stop(1.0)
 
+
+
+# ----------------------------------------------------------------- reloads
+CFG = """
+[daemon]
+shutdown_timeout_s = 2.0
+
+[[cameras]]
+name = "cam0"
+kind = "fake"
+read_timeout_s = 0.2
+
+[metrics]
+enabled = false
+
+[preview]
+enabled = false
+"""
+
+
+def test_a_reload_frees_the_replaced_pipeline_at_once(tmp_path, monkeypatch):
+    """The pipeline a SIGHUP replaced is reference cycles (stages and the threads that ran them):
+    left to the cyclic collector, its memory (model sessions, decoders, frames: hundreds of MB
+    in a real daemon) stayed in the heap, and glibc kept what it then freed. A reload now
+    collects it and returns the free heap to the OS (bench/soak.py: RSS +180 MB per reload)."""
+    import gc
+    import weakref
+
+    from daemon_fakes import FakeRig, FakeSink, make_components, wait_until
+
+    from mocapd.daemon.service import Service
+
+    monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(tmp_path / "run"))
+    cfg = tmp_path / "m.toml"
+    cfg.write_text(CFG)
+    sink = FakeSink(queue_len=10000)
+    svc = Service(cfg, make_components(FakeRig(fps=100), [sink]), exit_when_done=False)
+    gc.disable()  # (as between two automatic collections of a busy daemon)
+    try:
+        svc.startup()
+        assert wait_until(lambda: len(sink.received) > 3)
+        replaced = []
+        for _ in range(2):
+            replaced.append(weakref.ref(svc.pipeline))
+            assert svc.reload()
+            assert replaced[-1]() is None, "the replaced pipeline is still in memory after the reload"
+        assert wait_until(lambda: svc.pipeline.published > 3)
+    finally:
+        gc.enable()
+        svc.shutdown()
+
+
+def test_release_freed_memory_returns_the_freed_heap_to_the_os():
+    """What a reload calls once the old pipeline is gone: the heap freed by then is not kept
+    resident (glibc; elsewhere it only collects)."""
+    import subprocess
+
+    script = r"""
+import sys
+from mocapd.daemon.service import release_freed_memory
+def rss():
+    return int([l for l in open("/proc/self/status") if l.startswith("VmRSS")][0].split()[1]) // 1024
+base = rss()
+blocks = [bytearray(64 * 1024) for _ in range(3000)]  # ~190 MB below the mmap threshold
+pin = bytearray(4096)  # a live block above them: the heap's top cannot shrink past it
+peak = rss()
+del blocks
+ok = release_freed_memory()
+after = rss()
+print(base, peak, after, ok)
+sys.exit(0 if peak - base > 150 and after - base < 0.3 * (peak - base) else 1)
+"""
+    if not Path("/proc/self/status").exists():
+        import pytest
+
+        pytest.skip("needs /proc")
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, f"base, peak, after release (MiB), glibc: {r.stdout} {r.stderr[-2000:]}"
