@@ -289,3 +289,44 @@ def test_a_status_packet_error_on_the_health_read_is_a_fault(err, name):
     finally:
         d.close()
         bus.close()
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pseudo-terminal")
+def test_a_reply_that_comes_after_the_wait_is_not_the_answer_to_the_next_read():
+    """Servo 3 always answers 0.3 s late, after the driver has stopped waiting (0.1 s): each read
+    finds it silent, and the third read in a row is a fault. Its late reply must be dropped
+    before the next read, not taken as that read's answer (docs/outputs.md)."""
+    import time
+
+    from test_outputs_dxl_status import FakeServoBus
+
+    from mocapd.daemon.errors import DeviceIOError
+    from mocapd.drivers.outputs import dynamixel
+
+    class LateBus(FakeServoBus):
+        def _handle(self, inst, p):
+            import os
+
+            if inst != dynamixel.SYNC_READ:
+                return super()._handle(inst, p)
+            self.sync_reads += 1
+            for i in (1, 2):
+                os.write(self.master, dynamixel.status(i, 0, b"\x00"))
+            time.sleep(0.3)
+            os.write(self.master, dynamixel.status(3, 0, b"\x00"))
+
+    bus = LateBus([1, 2, 3])
+    cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=1_000_000, channels=channels("dynamixel", 3),
+                       status_period_s=0.5, status_timeout_ms=100.0, status_misses=3)
+    d = make_driver(cfg)
+    d.open()
+    try:
+        for k in range(2):
+            d.poll_status(0.5 * k)
+            time.sleep(0.5)  # the late reply is in the buffer before the next read
+        assert d._misses[3] == 2 and d._misses[1] == 0
+        with pytest.raises(DeviceIOError, match="id 3: no status reply to 3 reads in a row"):
+            d.poll_status(1.0)
+    finally:
+        d.close()
+        bus.close()
