@@ -357,14 +357,18 @@ class HardwareSink(Sink):
         if not self.connected:
             return
         try:
-            self.driver.poll_status(now)
             if out is None:
+                # the safe-off first, on the link as it is: a health read that fails now (a
+                # silent servo) would close the link before it, and the off would wait for the
+                # reconnect
                 if not self._off_applied:
                     self.driver.safe_off()
                     self._off_applied = True
                     self.safe_offs += 1
                     log.warning("output %s: e-stop (%s): actuators off", self.name, self.latch.reason)
+                self.driver.poll_status(now)
                 return
+            self.driver.poll_status(now)
             if self._off_applied:
                 self.driver.enable()
                 self._off_applied = False

@@ -330,3 +330,34 @@ def test_a_reply_that_comes_after_the_wait_is_not_the_answer_to_the_next_read():
     finally:
         d.close()
         bus.close()
+
+
+def test_an_estop_sends_the_safe_off_before_a_health_read_that_fails():
+    """The tick an e-stop trips, the safe-off goes out on the link as it is, before the driver's
+    health read: a read that fails then (a Dynamixel gone silent) closes the link after the off,
+    not before it (was: the read first, so the off waited for the reconnect's)."""
+    from mocapd.daemon.errors import DeviceError
+
+    s = sink("maestro", channels("maestro", 2))
+    calls, sent = [], []
+    s._tick(0.0)
+    s._tick(0.02)
+    assert s.connected
+    real_off = s.driver.safe_off
+
+    def off():
+        real_off()
+        calls.append("safe_off")
+        sent.append(drain(s))
+
+    def failing_read(now):
+        calls.append("poll")
+        raise DeviceError("status read: no reply")
+
+    s.driver.safe_off, s.driver.poll_status = off, failing_read
+    drain(s)
+    s.latch.trip("test")
+    s._tick(0.04)
+    assert calls == ["safe_off", "poll"], calls
+    assert s.safe_offs == 1 and not s.connected  # off sent, then the fault reported
+    assert sent[0]  # the off's bytes reached the port
