@@ -284,12 +284,13 @@ class PreviewServer:
         self.stats["clients"] = len(self._clients)
         hello = {"type": "hello", "parents": SMPL_PARENTS.tolist(), "bones": [list(b) for b in HALPE_BONES],
                  "estop": self.estop_latched}
-        await ws.send(json.dumps(hello))
-        last = self._last_pose
-        if last is not None and self._sendable(last):  # a page that joins late gets the newest pose, never a NaN one
-            client.offer("pose", self._pose_msg(last))
-        sender = asyncio.ensure_future(self._sender(client))
-        try:
+        sender = None
+        try:  # (the hello too: a page gone before it is read must not stay among the clients)
+            await ws.send(json.dumps(hello))
+            last = self._last_pose
+            if last is not None and self._sendable(last):  # a page that joins late gets the newest pose, never a NaN one
+                client.offer("pose", self._pose_msg(last))
+            sender = asyncio.ensure_future(self._sender(client))
             async for raw in ws:
                 try:
                     msg = json.loads(raw)
@@ -307,7 +308,8 @@ class PreviewServer:
         except Exception:  # noqa: BLE001 - a broken page connection ends only that page
             pass
         finally:
-            sender.cancel()
+            if sender is not None:
+                sender.cancel()
             self._clients.discard(client)
             self.stats["clients"] = len(self._clients)
 

@@ -423,3 +423,28 @@ def test_stop_is_bounded_with_pages_that_stopped_reading():
         s.stop(timeout=0)
         for c in stalled:
             c.close()
+
+
+def test_a_page_gone_before_its_hello_does_not_stay_a_client():
+    """The hello's send raising (the connection closed under it) ends that page's handler with
+    the page no longer among the clients (the send was outside the handler's cleanup: the client
+    and its frame slots stayed for good, and every frame was encoded for it)."""
+    import asyncio
+
+    from websockets.exceptions import ConnectionClosedError
+
+    class GoneWs:
+        remote_address = ("127.0.0.1", 1)
+
+        async def send(self, msg):
+            raise ConnectionClosedError(None, None)
+
+        def __aiter__(self):
+            return self
+
+        async def __anext__(self):
+            raise StopAsyncIteration
+
+    s = PreviewServer(port=0)
+    asyncio.run(s._handler(GoneWs()))  # a broken page connection ends only that page
+    assert not s._clients and s.stats["clients"] == 0
