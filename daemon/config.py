@@ -241,7 +241,7 @@ class OutputConfig(Section):
     """
 
     kind: Literal[
-        "maestro", "dynamixel", "ssc32", "odrive", "cubemars", "dbc", "vmc", "websocket", "bvh", "amass", "recorder"
+        "maestro", "dynamixel", "ssc32", "odrive", "cubemars", "dbc", "vmc", "websocket", "bvh", "amass"
     ] = Field(description="sink type")
     name: str | None = Field(None, description="sink name (default: kind)")
     enabled: bool = Field(True, description="open this sink")
@@ -293,6 +293,14 @@ class OutputConfig(Section):
     estop_input_mode: Literal["exists", "high", "low"] = Field(
         "exists", description="estop_input trips when the file exists / reads 1 / reads 0 (gpio modes: unreadable trips)")
     channels: list[ChannelConfig] = Field([], description="hardware sinks: the channels")
+
+    @field_validator("kind", mode="before")
+    @classmethod
+    def _not_the_recorder(cls, v):
+        if v == "recorder":  # the shared design draws it among the outputs; it is not one here
+            raise ValueError('"recorder" is not an output kind: the MCAP recording is configured by '
+                             "[recording] (enabled = true)")
+        return v
 
     @model_validator(mode="after")
     def _per_kind(self):
@@ -349,7 +357,6 @@ OUTPUT_KEYS: dict[str, tuple[str, ...]] = {
     "websocket": ("queue", "host", "tcp_port", "token"),
     "bvh": ("queue", "path", "fps"),
     "amass": ("queue", "path", "fps", "gender"),
-    "recorder": (),  # a placeholder: the daemon's recorder is configured by [recording]
 }
 OUTPUT_COMMON_KEYS = ("kind", "name", "enabled")
 
@@ -860,7 +867,7 @@ def _check_output_names(data: dict, probs: _Problems) -> None:
     taken: dict[str, tuple[int, str | None]] = {}  # final name -> (output index, unnamed as)
     for i, raw in enumerate(_entries(data, "outputs")):
         o = _valid(OutputConfig, raw)
-        if o is None or not o.enabled or o.kind == "recorder":
+        if o is None or not o.enabled:
             continue
         name = o.sink_name
         if o.name is None:

@@ -478,7 +478,7 @@ def build_sinks(outputs, config_dir: str | Path | None = None) -> list[Sink]:
     sinks: list[Sink] = []
     names: set[str] = set()
     for cfg in outputs:
-        if not cfg.enabled or cfg.kind == "recorder":
+        if not cfg.enabled:
             continue
         s = build_sink(cfg, config_dir)
         s.name = numbered_name(s.name, names)  # (a given name twice is refused at config)

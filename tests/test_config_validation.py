@@ -602,3 +602,13 @@ def test_preview_origins_must_be_origins(tmp_path):
     assert k == "preview.origins" and "scheme://host[:port]" in msg and not msg.startswith("Value error")
     cfg = load_config(write(tmp_path, CAMERA + '[preview]\norigins = ["HTTP://LocalHost:9000/"]\n', "ok.toml"))
     assert cfg.preview.origins == ["http://localhost:9000"]
+
+
+def test_a_recorder_output_is_refused_with_where_recording_is_configured(tmp_path, capsys):
+    """``kind = "recorder"`` was accepted and did nothing: check-config said ok and nothing was
+    recorded. It is refused at load, naming the key and the [recording] section."""
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "vmc"\n[[outputs]]\nkind = "recorder"\n')
+    [(line, key, msg)] = problems(p)
+    assert (line, key) == (7, "outputs[1].kind") and "[recording]" in msg and "enabled = true" in msg
+    rc, out = check_config(capsys, p)
+    assert rc == 1 and f"{p}:7: outputs[1].kind:" in out and "[recording]" in out
