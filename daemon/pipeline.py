@@ -1372,6 +1372,8 @@ class Pipeline:
         drops["fit"] = self._fit_box.drops
         if self._recorder is not None:
             drops["recorder"] = self._recorder.drops
+        if getattr(self, "_grouper", None) is not None:  # frames too late for their set, or pushed out
+            drops.update({f"group_{k}": v for k, v in getattr(self._grouper, "drops", {}).items()})
         sinks = {}
         for s in self._sinks:
             try:

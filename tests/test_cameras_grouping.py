@@ -69,6 +69,7 @@ def test_late_frame_is_dropped_and_counted():
     assert len(g.poll(now_ns=11 * MS)) == 1     # emitted with a gap for b
     g.push(fr("b", 2), now_ns=12 * MS)          # b's frame for that instant comes too late
     assert g.stats["late"] == 1
+    assert g.drops == {"late:a": 0, "late:b": 1, "overflow:a": 0, "overflow:b": 0}  # per camera
     g.push(fr("unknown", 3))
     assert g.stats["unknown"] == 1
 

@@ -222,6 +222,8 @@ def test_multiview_triangulates_and_degrades_when_a_camera_is_lost(grouper):
     assert fitter.fits[-1] == ("world", ("cam0",))
     sv = pipe.stats()["set_views"]  # and the stats say the sets came in short
     assert sv.get(3, 0) > 10 and sv.get(1, 0) > 0
+    if grouper == "real":  # the grouper's own drops are reported with the others, per camera
+        assert {f"group_{k}:{n}" for k in ("late", "overflow") for n in names} <= set(pipe.stats()["drops"])
     rig.unplugged.clear()
     assert wait_until(lambda: fitter.fits[-1] == ("world", ("cam0", "cam1", "cam2")), timeout=5)
     assert pipe.stop(3)

@@ -71,6 +71,9 @@ class FrameGrouper:
         self._decided: dict[str, int | None] = dict.fromkeys(self.names)
         self._lock = threading.Lock()
         self.stats = {"sets": 0, "complete": 0, "gaps": 0, "late": 0, "overflow": 0, "unknown": 0}
+        # the frames dropped here, per camera: "late:<cam>", "overflow:<cam>" (the pipeline
+        # reports them with its other drops)
+        self.drops = {f"{k}:{n}": 0 for k in ("late", "overflow") for n in self.names}
 
     def push(self, frame: Frame, now_ns: int | None = None) -> None:
         """Add one frame (``now_ns``: its arrival time on the host clock; default now)."""
@@ -83,9 +86,11 @@ class FrameGrouper:
             done = self._decided[frame.camera]
             if done is not None and frame.timestamp_ns <= done:
                 self.stats["late"] += 1
+                self.drops[f"late:{frame.camera}"] += 1
                 return
             if len(q) == q.maxlen:
                 self.stats["overflow"] += 1
+                self.drops[f"overflow:{frame.camera}"] += 1
             # keep each camera's queue in time order
             if q and frame.timestamp_ns < q[-1][0].timestamp_ns:
                 items = sorted([*q, (frame, now)], key=lambda fa: fa[0].timestamp_ns)
