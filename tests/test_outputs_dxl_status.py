@@ -94,8 +94,12 @@ def bus():
 
 
 def sink_on(bus, **kw):
+    """(status_timeout_ms: 50 by default; tests where every servo answers give more, since the
+    read returns as soon as the replies are in and the fake's thread may be starved on a busy
+    machine: the sink's clock runs ~20x faster than real time here)"""
+    kw.setdefault("status_timeout_ms", 50.0)
     cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=1_000_000, channels=channels("dynamixel", 3),
-                       ramp_s=0.1, status_timeout_ms=50.0, **kw)
+                       ramp_s=0.1, **kw)
     return HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
 
 
@@ -131,7 +135,7 @@ def test_packets_split_from_a_noisy_stream_and_bad_crc_is_skipped():
 
 
 def test_healthy_servos_are_read_and_commanded(bus):
-    s = sink_on(bus)
+    s = sink_on(bus, status_timeout_ms=200.0)
     try:
         run(s, 0.0, 1.6)
         assert wait_for(lambda: all(len(g) >= 150 for g in bus.goals.values()))
@@ -145,7 +149,7 @@ def test_healthy_servos_are_read_and_commanded(bus):
 
 
 def test_hardware_error_is_reported_and_retried_until_the_servo_is_rebooted(bus):
-    s = sink_on(bus)
+    s = sink_on(bus, status_timeout_ms=200.0)
     try:
         t = run(s, 0.0, 0.6)
         bus.overheat(2)
@@ -195,7 +199,7 @@ def test_a_servo_that_stays_silent_is_retried_with_a_growing_backoff(bus):
     finally:
         s._shutdown(0.1)
     assert len(waits) >= 3 and waits[:3] == pytest.approx([0.1, 0.2, 0.4])
-    assert waits == sorted(waits) and waits[-1] >= 3.2 and len(waits) <= 7  # was 0.1 s every time
+    assert waits == sorted(waits) and waits[-1] >= 3.2 - 1e-9 and len(waits) <= 7  # was 0.1 s every time
 
 
 def test_status_reads_off_sends_only(bus):
