@@ -65,6 +65,15 @@ class RigConfig(Section):
     calibration: str | None = Field(None, description="anipose/Pose2Sim calibration TOML; none = per-camera FOV")
     sync_tolerance_ms: float = Field(8.0, gt=0, description="frames within this of each other form one set")
     max_set_wait_ms: float = Field(40.0, gt=0, description="wait this long for the other views, then emit with gaps")
+    full_parallax_deg: float = Field(15.0, ge=0, lt=180, description="a triangulated keypoint whose views meet at less parallax than this gets a lower confidence, in proportion to its depth information (cameras side by side, a far point, two cameras facing each other)")
+    min_parallax_deg: float = Field(3.0, ge=0, lt=180, description="at or below this parallax a keypoint is not triangulated (its depth is undetermined); 0 and 0 turn the check off")
+
+    @model_validator(mode="after")
+    def _parallax_order(self):
+        if self.min_parallax_deg > self.full_parallax_deg:
+            raise ValueError(f"min_parallax_deg ({self.min_parallax_deg:g}) is above full_parallax_deg "
+                             f"({self.full_parallax_deg:g})")
+        return self
 
 
 # ----------------------------------------------------------------------- model

@@ -1083,7 +1083,9 @@ class Pipeline:
             for c, g in zip(*np.nonzero(swapped), strict=True):
                 key = f"{names[c]}:{SWAP_GROUP_NAMES[g]}"
                 self._swaps[key] = self._swaps.get(key, 0) + 1
-        xyz, c3, used = self.comp.triangulate(cams, uv, conf, min_views=2)
+        rig = self.cfg.rig
+        xyz, c3, used = self.comp.triangulate(cams, uv, conf, min_views=2, full_parallax_deg=rig.full_parallax_deg,
+                                              min_parallax_deg=rig.min_parallax_deg)  # fmt: skip
         xyz = np.asarray(xyz, dtype=np.float64)
         c3 = np.asarray(c3, dtype=np.float64)
         ok = np.isfinite(xyz).all(axis=1) & np.isfinite(c3)

@@ -612,3 +612,9 @@ def test_a_recorder_output_is_refused_with_where_recording_is_configured(tmp_pat
     assert (line, key) == (7, "outputs[1].kind") and "[recording]" in msg and "enabled = true" in msg
     rc, out = check_config(capsys, p)
     assert rc == 1 and f"{p}:7: outputs[1].kind:" in out and "[recording]" in out
+
+
+def test_a_min_parallax_above_the_full_one_is_refused(tmp_path):
+    p = write(tmp_path, CAMERA + "[rig]\nfull_parallax_deg = 10.0\nmin_parallax_deg = 12.0\n")
+    [(_line, key, msg)] = problems(p)
+    assert key == "rig" and "min_parallax_deg (12) is above full_parallax_deg (10)" in msg

@@ -229,6 +229,34 @@ def test_multiview_triangulates_and_degrades_when_a_camera_is_lost(grouper):
     assert pipe.stop(3)
 
 
+def test_the_rigs_parallax_settings_reach_the_triangulation():
+    """[rig] full_parallax_deg / min_parallax_deg are what the fusion's triangulation uses; the
+    config's defaults are triangulate()'s own."""
+    from mocapd.calibration import triangulate as tri_mod
+    from mocapd.daemon.config import RigConfig
+
+    assert (RigConfig().full_parallax_deg, RigConfig().min_parallax_deg) == (
+        tri_mod.DEFAULT_FULL_PARALLAX_DEG, tri_mod.DEFAULT_MIN_PARALLAX_DEG)
+    names = ["cam0", "cam1"]
+    rig, fitter = FakeRig(fps=100), FakeFitter()
+    comp = make_components(rig, [FakeSink(queue_len=1000)], fitter, calibration_for(names))
+    got = []
+
+    def tri(cams, uv, conf, min_views=2, **kw):
+        got.append(kw)
+        return fake_triangulate(cams, uv, conf, min_views)
+
+    comp.triangulate = tri
+    pipe = Pipeline(config(2, calibrated=True, rig={"calibration": "calib.toml", "full_parallax_deg": 20.0,
+                                                     "min_parallax_deg": 5.0}), comp)  # fmt: skip
+    pipe.start()
+    try:
+        assert wait_until(lambda: len(got) > 3)
+    finally:
+        assert pipe.stop(3)
+    assert got[0] == {"full_parallax_deg": 20.0, "min_parallax_deg": 5.0}
+
+
 def test_left_right_swaps_are_undone_before_triangulation_and_counted():
     """With 3+ calibrated views the fusion asks correct_swaps first, triangulates what it
     returns and counts each undone swap per camera and group in stats()["swaps"]."""
