@@ -240,6 +240,9 @@ def output_file(o: OutputConfig, config_dir: str | Path | None) -> Path:
     return p if p.is_absolute() or config_dir is None else Path(config_dir) / p
 
 
+MIN_TAKE_S = 1.0  # amass max_take_s: a shorter take (a file a second or less) is a mistake
+
+
 class OutputConfig(Section):
     """One sink (``[[outputs]]``); which keys apply depends on ``kind`` (:data:`OUTPUT_KEYS`:
     a config file that gives another kind's key is refused at load).
@@ -292,6 +295,10 @@ class OutputConfig(Section):
     path: str | None = Field(None, description="file sinks: output path")
     fps: float | None = Field(None, gt=0, description="file sinks: frame rate written (default: from timestamps)")
     gender: Literal["neutral", "male", "female"] = Field("neutral", description="amass: gender field")
+    max_take_s: float = Field(
+        900.0, ge=0, description="amass: a take spanning this many seconds of pose time is closed (its npz "
+        "written) and the poses go on in the next take name; writing an npz holds ~2 KB a frame (900 s at 60 fps: "
+        f"~110 MB); 0 = one take until stop or reload (a day at 60 fps: ~10 GB); else at least {MIN_TAKE_S:g}")
     rate_hz: float = Field(100.0, gt=0, le=1000, description="hardware sinks: command rate")
     queue: int = Field(4, ge=1, le=1024, description="bounded queue length (drop oldest)")
     hold_s: float = Field(0.5, ge=0, le=10, description="on tracking loss hold this long, then ease to neutral")
@@ -309,6 +316,14 @@ class OutputConfig(Section):
         if v == "recorder":  # the shared design draws it among the outputs; it is not one here
             raise ValueError('"recorder" is not an output kind: the MCAP recording is configured by '
                              "[recording] (enabled = true)")
+        return v
+
+    @field_validator("max_take_s")
+    @classmethod
+    def _take_length(cls, v):
+        if 0 < v < MIN_TAKE_S:
+            raise ValueError(f"{v:g} s: a take is at least {MIN_TAKE_S:g} s long (0 = never closed before "
+                             "stop or reload)")
         return v
 
     @model_validator(mode="after")
@@ -365,7 +380,7 @@ OUTPUT_KEYS: dict[str, tuple[str, ...]] = {
     "vmc": ("queue", "host", "udp_port"),
     "websocket": ("queue", "host", "tcp_port", "token"),
     "bvh": ("queue", "path", "fps"),
-    "amass": ("queue", "path", "fps", "gender"),
+    "amass": ("queue", "path", "fps", "gender", "max_take_s"),
 }
 OUTPUT_COMMON_KEYS = ("kind", "name", "enabled")
 

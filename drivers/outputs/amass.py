@@ -27,6 +27,15 @@ opens, longer ones in a thread beside it (a closing sink waits for it up to
 to its last whole record, the frames stay buffered (up to ``MAX_BUFFERED``; beyond, the
 oldest are counted as ``lost``) and the write is retried every ``FLUSH_S`` (the first
 failure and the recovery logged), in parts of whole records: what fits is kept.
+
+Building the npz holds about 2 KB a frame at once (the journal read whole, the grid, the
+arrays: measured ~190 MiB at 100k frames, ~570 MiB at 300k), so the sink rotates: once a
+take spans ``max_take_s`` of pose time (``[[outputs]]`` key, default 900 s; 0: never), the
+first pose at or past it opens the next take (:func:`take_path`'s next free name: the
+journal before still reserves its own) after the take's buffered frames are flushed, and
+the take's npz is written from its journal in a thread, the journal locked until it is
+removed as at close, so nothing is lost and a crash meanwhile leaves a whole journal for
+the recovery above. One take's npz is built at a time.
 """
 
 from __future__ import annotations
@@ -45,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.daemon.errors import RecordingError
+from mocapd.daemon.errors import MocapError, RecordingError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import to_yup
 from mocapd.drivers.outputs.takes import take_path
@@ -262,11 +271,12 @@ def recover_leftovers(path: Path, small: bool | None = None) -> list[Path]:
     return out
 
 
-def open_journal(path: Path) -> tuple[Path, int]:
+def open_journal(path: Path, warn: bool = True) -> tuple[Path, int]:
     """Create and lock the journal of a new take on ``path`` (or on the next free take
-    name: never over an earlier take, nor a journal being written). -> (npz path, fd)."""
+    name: never over an earlier take, nor a journal being written; ``warn`` False: that is
+    expected, logged at info). -> (npz path, fd)."""
     for _ in range(100):
-        dest = take_path(path, reserve=JOURNAL_SUFFIX)
+        dest = take_path(path, reserve=JOURNAL_SUFFIX, warn=warn)
         j = journal_of(dest)
         dest.parent.mkdir(parents=True, exist_ok=True)
         try:
@@ -284,11 +294,14 @@ class AmassWriter:
     (the npz, then the journal removed). The journal is created and locked here, at once
     (:func:`open_journal`): its header follows with the first frame."""
 
-    def __init__(self, path: str | Path, fps: float | None = None, gender: str = "neutral") -> None:
-        self.path, self._fd = open_journal(Path(path))  # the npz (may be moved before close)
+    def __init__(self, path: str | Path, fps: float | None = None, gender: str = "neutral",
+                 next_take: bool = False) -> None:
+        # (next_take: a rotation's, on the next free name as expected: no warning)
+        self.path, self._fd = open_journal(Path(path), warn=not next_take)  # the npz (may be moved before close)
         self.journal = journal_of(self.path)  # fixed for the take
         self.fps, self.gender = fps, gender
         self.frames = 0
+        self.t_first: int | None = None  # the first pose's timestamp (the take's start, ns)
         self.written = (0, 0, 0.0)  # (frames on the grid, gap slots filled, rate Hz) once closed
         self.skipped = 0
         self.lost = 0
@@ -345,6 +358,8 @@ class AmassWriter:
             raise RecordingError(f"{self.path}: {betas.size} betas in a take of {self._n_betas}")
         self._buf.append((int(pose.timestamp_ns), aa.reshape(72), tr, float(pose.scale), betas,
                           str(pose.tracking).encode("ascii", "replace")[:_TRACKING_BYTES]))  # fmt: skip
+        if self.t_first is None:
+            self.t_first = int(pose.timestamp_ns)
         self.frames += 1
         if len(self._buf) > MAX_BUFFERED:
             drop = len(self._buf) - MAX_BUFFERED
@@ -431,6 +446,9 @@ class AmassSink(EventSink):
         self.writer: AmassWriter | None = None
         self._last = (0, 0, 0)  # (frames, skipped, lost) of the last closed take
         self._recovery: threading.Thread | None = None
+        self.max_take_ns = round(cfg.max_take_s * 1e9)  # 0: one take until close
+        self._closing: threading.Thread | None = None  # the npz of the take before, being written
+        self.rotations = 0  # takes closed at max_take_s
 
     def _open(self) -> None:
         # leftovers of a crash: the small ones (empty ones, short takes) before the new take
@@ -452,13 +470,63 @@ class AmassSink(EventSink):
             log.warning("sink %s: recovering earlier takes: %s", self.name, e)
 
     def _handle(self, pose) -> None:
+        w = self.writer
+        if (self.max_take_ns and w.t_first is not None and pose.timestamp_ns - w.t_first >= self.max_take_ns
+                and pose.is_finite()):  # fmt: skip
+            self._rotate()
         self.writer.write(pose)
+
+    def _rotate(self) -> None:
+        """The take reached ``max_take_s``: its journal made whole on disk here, the next take
+        opened (the next free name: the journal before still reserves its own), and the
+        take's npz written from its journal in a thread (as :meth:`AmassWriter.close`, the
+        journal locked until it is removed), so the sink goes on at once. Not while the disk
+        refuses the journal (its buffered frames would be lost) nor when the next take
+        cannot open: the take goes on, retried at the next pose."""
+        w = self.writer
+        if w._failing:
+            return
+        try:
+            w.flush()
+        except RecordingError as e:
+            self._error(e)
+            return
+        self._join_closing()  # one take's npz at a time: the memory stays one take's
+        try:
+            nxt = AmassWriter(self.base, self.fps, self.gender, next_take=True)
+        except (MocapError, OSError) as e:
+            self._error(e)
+            log.warning("sink %s: cannot open the next take (%s); %s goes on", self.name, e, w.path.name)
+            return
+        if w.path.exists():  # taken while this take ran (another program): beside it
+            w.path = take_path(w.path, reserve=JOURNAL_SUFFIX, self_reserved=w.journal)
+        self.writer, self.path = nxt, nxt.path
+        self.rotations += 1
+        log.info("AMASS take %s reached %g s: the poses go on in %s", w.path.name, self.max_take_ns * 1e-9,
+                 nxt.path.name)  # fmt: skip
+        self._closing = threading.Thread(target=self._close_take, args=(w,), name=f"{self.name}-close", daemon=True)
+        self._closing.start()
+
+    def _close_take(self, w: AmassWriter) -> None:
+        try:
+            w.close()
+        except Exception as e:  # noqa: BLE001 - reported; its journal stays (recovered at the next open)
+            self._error(e)
+            log.error("sink %s: close of take %s: %s", self.name, w.path, e)
+            return
+        self._log_closed(w)
+
+    def _join_closing(self) -> None:
+        if self._closing is not None:
+            self._closing.join()  # (no time limit: the take's files are whole before the next step)
+            self._closing = None
 
     def _idle(self) -> None:
         if self.writer is not None:
             self.writer.flush_if_due()
 
     def _close(self) -> None:
+        self._join_closing()
         if self.writer is None:
             return
         w, self.writer = self.writer, None  # (a failed close is not retried: its journal stays)
@@ -470,15 +538,19 @@ class AmassSink(EventSink):
         finally:
             if self._recovery is not None:  # (a replay's exit waits for it: the files are whole)
                 self._recovery.join(RECOVERY_WAIT_S)
+        self._log_closed(w)
+
+    @staticmethod
+    def _log_closed(w: AmassWriter) -> None:
         if w.frames:
             n, filled, rate = w.written
-            log.info("AMASS npz %s: %d frames at %.3g fps (%d poses%s)", self.path, n, rate, w.frames,
+            log.info("AMASS npz %s: %d frames at %.3g fps (%d poses%s)", w.path, n, rate, w.frames,
                      f"; {filled} gap slot(s) interpolated" if filled else "")  # fmt: skip
         else:
-            log.info("AMASS take on %s: no frame, nothing written", self.path)
+            log.info("AMASS take on %s: no frame, nothing written", w.path)
 
     def stats(self) -> dict:
         w = self.writer
         frames, skipped, lost = (w.frames, w.skipped, w.lost) if w else self._last
         return {**super().stats(), "frames": frames, "skipped_nonfinite": skipped, "lost": lost,
-                "path": str(self.path)}  # fmt: skip
+                "path": str(self.path), "rotations": self.rotations}  # fmt: skip

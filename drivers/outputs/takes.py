@@ -3,7 +3,8 @@
 A BVH or AMASS sink whose ``path`` already exists (the take before a SIGHUP reload, a
 restart of the service, yesterday's session) writes beside it instead: ``walk.bvh`` ->
 ``walk-2.bvh``, ``walk-3.bvh``, ... (the first free number), and says so in the log. An
-AMASS take also reserves its name while it is written (its journal, ``walk.npz.partial``).
+AMASS take also reserves its name while it is written (its journal, ``walk.npz.partial``),
+and its next take after ``max_take_s`` (a rotation) takes the next free name the same way.
 """
 
 from __future__ import annotations
@@ -14,10 +15,11 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 
-def take_path(path: Path, reserve: str = "", self_reserved: Path | None = None) -> Path:
+def take_path(path: Path, reserve: str = "", self_reserved: Path | None = None, warn: bool = True) -> Path:
     """``path`` when it is free, else the first free ``<stem>-<n><suffix>`` (n >= 2). Free:
     nothing there, nor (with ``reserve``) at the name + ``reserve`` (a take being written),
-    unless that is ``self_reserved`` (the caller's own)."""
+    unless that is ``self_reserved`` (the caller's own). ``warn`` False: the move is expected
+    (a rotation's next take), logged at info."""
 
     def taken(p: Path) -> bool:
         if p.exists():
@@ -32,5 +34,6 @@ def take_path(path: Path, reserve: str = "", self_reserved: Path | None = None) 
     n = 2
     while taken(p := path.with_name(f"{path.stem}-{n}{path.suffix}")):
         n += 1
-    log.warning("%s exists (an earlier take): this take goes to %s", path, p.name)
+    log.log(logging.WARNING if warn else logging.INFO, "%s exists (an earlier take): this take goes to %s",
+            path, p.name)  # fmt: skip
     return p
