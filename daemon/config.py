@@ -322,8 +322,7 @@ class OutputConfig(Section):
     @classmethod
     def _take_length(cls, v):
         if 0 < v < MIN_TAKE_S:
-            raise ValueError(f"{v:g} s: a take is at least {MIN_TAKE_S:g} s long (0 = never closed before "
-                             "stop or reload)")
+            raise ValueError(f"a take is at least {MIN_TAKE_S:g} s long (0 = never closed before stop or reload)")
         return v
 
     @model_validator(mode="after")
