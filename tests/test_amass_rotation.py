@@ -1,0 +1,305 @@
+"""The AMASS sink's take rotation (``max_take_s``): a take that spans it is closed and the
+poses go on in the next take name; none lost or duplicated, and a crash at the boundary
+loses nothing already flushed."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.config import OutputConfig
+from mocapd.daemon.errors import ConfigError, RecordingError
+from mocapd.daemon.sinks import build_sinks
+from mocapd.drivers.outputs import amass
+from mocapd.drivers.outputs.amass import journal_of
+
+sys.path.insert(0, str(Path(__file__).parent))
+from outputs_common import make_pose, random_pose_aa  # noqa: E402
+from test_amass_journal import _poses  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+KEYS = {"poses", "trans", "betas", "mocap_framerate", "gender", "betas_per_frame", "timestamps_ns", "scale",
+        "tracking", "filled"}  # fmt: skip
+
+
+def _at(ts_ns, seed=5):
+    rng = np.random.default_rng(seed)
+    return [make_pose(random_pose_aa(rng), trans=(0.0, 0.9, 0.001 * k), t_ns=int(t)) for k, t in enumerate(ts_ns)]
+
+
+@pytest.fixture
+def sink():
+    """-> make(folder, **keys): a started amass sink on folder/take.npz, stopped at teardown
+    whatever happened (its thread is not a daemon: one left running would hang the run)."""
+    made = []
+
+    def make(folder, **kw):
+        (s,) = build_sinks([OutputConfig(kind="amass", path="take.npz", **kw)], config_dir=folder)
+        made.append(s)
+        s.start()
+        return s
+
+    yield make
+    for s in made:
+        s.stop(5.0)
+
+
+def feed(s, poses):
+    """Submit as a camera would (never deeper than the queue), failing rather than waiting
+    for ever on a sink that is gone."""
+    t_end = time.monotonic() + 30
+    for p in poses:
+        while s.stats()["queue"] >= 32:
+            assert s.stats()["running"] and time.monotonic() < t_end, s.stats()
+            time.sleep(0.002)
+        s.submit(p)
+
+
+def _takes(tmp_path, names):
+    """name -> the npz, loaded whole (each must be a valid npz with every key)."""
+    out = {}
+    for n in names:
+        with np.load(tmp_path / n) as z:
+            assert set(z.files) == KEYS, n
+            out[n] = {k: z[k] for k in z.files}
+    return out
+
+
+def _pose_times(z):
+    return z["timestamps_ns"][~z["filled"]]
+
+
+def test_poses_across_the_boundary_land_in_the_next_take(sink, tmp_path):
+    """1 s takes of poses 10 ms apart: 100 poses a take, the one at 1.000 s the next take's
+    first; every pose once, each take on its own grid from its first pose."""
+    ts = [k * 10_000_000 for k in range(100)] + [1_003_700_000 + k * 10_000_000 for k in range(250)]
+    poses = _at(ts)
+    s = sink(tmp_path, max_take_s=1)
+    feed(s, poses)
+    s.stop(5.0)
+    names = ["take.npz", "take-2.npz", "take-3.npz", "take-4.npz"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names)  # no journal, no temporary file left
+    z = _takes(tmp_path, names)
+    got = np.concatenate([_pose_times(z[n]) for n in names])
+    np.testing.assert_array_equal(got, ts)  # none lost, none twice, in order
+    assert [len(_pose_times(z[n])) for n in names] == [100, 100, 100, 50]
+    for n in names:  # a grid from the take's first pose, its rate from its own poses
+        assert not z[n]["filled"].any()
+        assert float(z[n]["mocap_framerate"]) == pytest.approx(100.0)
+    assert z["take-2.npz"]["timestamps_ns"][0] == 1_003_700_000  # not a slot of the take before
+    k = 0
+    for n in names:  # each pose as it came, in its take
+        m = len(z[n]["poses"])
+        np.testing.assert_allclose(z[n]["trans"], [p.trans_m for p in poses[k:k + m]])
+        k += m
+    st = s.stats()
+    assert st["rotations"] == 3 and Path(st["path"]).name == "take-4.npz" and st["errors"] == 0
+
+
+def test_the_next_takes_follow_the_free_name_rule(sink, tmp_path):
+    """Yesterday's take.npz and take-3.npz stay as they were; the takes go to the first free
+    names: take-2, take-4, take-5."""
+    (tmp_path / "take.npz").write_bytes(b"yesterday")
+    (tmp_path / "take-3.npz").write_bytes(b"yesterday 3")
+    s = sink(tmp_path, max_take_s=1, fps=100)
+    feed(s, _poses(250))
+    s.stop(5.0)
+    assert (tmp_path / "take.npz").read_bytes() == b"yesterday"
+    assert (tmp_path / "take-3.npz").read_bytes() == b"yesterday 3"
+    z = _takes(tmp_path, ["take-2.npz", "take-4.npz", "take-5.npz"])
+    assert [len(v["poses"]) for v in z.values()] == [100, 100, 50]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["take-2.npz", "take-3.npz", "take-4.npz",
+                                                          "take-5.npz", "take.npz"]  # fmt: skip
+
+
+def test_the_default_rotates_at_900_s_and_0_never(sink, tmp_path):
+    ts = [k * 1_000_000_000 for k in range(1000)]  # a pose a second for 1000 s
+    poses = _at(ts, seed=6)
+    s = sink(tmp_path / "default")
+    feed(s, poses)
+    s.stop(5.0)
+    z = _takes(tmp_path / "default", ["take.npz", "take-2.npz"])
+    assert [len(_pose_times(v)) for v in z.values()] == [900, 100]
+    assert z["take-2.npz"]["timestamps_ns"][0] == 900_000_000_000
+    s = sink(tmp_path / "never", max_take_s=0)
+    feed(s, poses)
+    s.stop(5.0)
+    assert [p.name for p in (tmp_path / "never").iterdir()] == ["take.npz"]
+    np.testing.assert_array_equal(_pose_times(_takes(tmp_path / "never", ["take.npz"])["take.npz"]), ts)
+
+
+def test_a_slow_npz_write_does_not_stall_the_sink(sink, tmp_path, monkeypatch):
+    """The take before's npz is written beside the sink: the next take's poses are handled
+    (and flushed) while it is still being written."""
+    real = amass._write_npz
+    entered, release = threading.Event(), threading.Event()
+
+    def slow(path, *a, **kw):
+        if path.name == "take.npz":
+            entered.set()
+            assert release.wait(10)
+        return real(path, *a, **kw)
+
+    monkeypatch.setattr(amass, "_write_npz", slow)
+    s = sink(tmp_path, max_take_s=1, fps=100)
+    try:
+        feed(s, _poses(160))
+        assert entered.wait(5)  # the first take's npz is being written ...
+        t_end = time.monotonic() + 5
+        while s.stats()["processed"] < 160 and time.monotonic() < t_end:
+            time.sleep(0.01)
+        assert s.stats()["processed"] == 160  # ... and the sink went on meanwhile
+        assert not (tmp_path / "take.npz").exists() and journal_of(tmp_path / "take.npz").exists()
+    finally:
+        release.set()
+    s.stop(5.0)
+    z = _takes(tmp_path, ["take.npz", "take-2.npz"])
+    assert [len(v["poses"]) for v in z.values()] == [100, 60]
+    assert not list(tmp_path.glob("*.partial"))
+
+
+def _crash_after_a_rotation(tmp_path: Path, n: int) -> None:
+    """A process whose sink rotated at 1 s (100 poses) and flushed the next take, SIGKILLed
+    while the first take's npz is still being written (it never finishes here)."""
+    code = textwrap.dedent(f"""
+        import os, sys, threading, time, traceback
+        threading.Timer(30, os._exit, (3,)).start()  # never left behind (the sink's thread is not a daemon)
+        sys.path.insert(0, {str(ROOT / 'tests')!r})
+        from test_amass_journal import _poses, feed
+        from mocapd.daemon.config import OutputConfig
+        from mocapd.daemon.sinks import build_sinks
+        from mocapd.drivers.outputs import amass
+        amass._write_npz = lambda *a, **kw: threading.Event().wait()
+        (s,) = build_sinks([OutputConfig(kind="amass", path="take.npz", max_take_s=1)],
+                           config_dir={str(tmp_path)!r})
+        s.start()
+        try:
+            feed(s, _poses({n}))
+            t_end = time.monotonic() + 20
+            while s.stats()["processed"] < {n} and time.monotonic() < t_end:
+                time.sleep(0.01)
+            assert s.stats()["rotations"] == 1 and s._closing.is_alive(), s.stats()
+            s.writer.flush()
+        except BaseException:
+            traceback.print_exc()
+            os._exit(1)
+        print("ready", flush=True)
+        time.sleep(60)
+    """)
+    env = {**os.environ, "PYTHONPATH": str(ROOT.parent) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env,
+                            cwd=ROOT / "tests")  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == "ready"  # (the child's errors: on stderr)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        assert proc.returncode == -signal.SIGKILL
+    finally:
+        proc.kill()
+
+
+def test_a_crash_right_after_a_rotation_loses_nothing_flushed(sink, tmp_path):
+    _crash_after_a_rotation(tmp_path, 150)
+    # both journals whole on disk, no npz yet
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["take-2.npz.partial", "take.npz.partial"]
+    s = sink(tmp_path, max_take_s=1)  # the next sink on the path recovers both
+    feed(s, _poses(10, t0=10**10))
+    s.stop(5.0)
+    assert Path(s.stats()["path"]).name == "take-3.npz"
+    z = _takes(tmp_path, ["take.npz", "take-2.npz", "take-3.npz"])
+    got = np.concatenate([_pose_times(z[n]) for n in ("take.npz", "take-2.npz")])
+    np.testing.assert_array_equal(got, [p.timestamp_ns for p in _poses(150)])
+    assert [len(v["poses"]) for v in z.values()] == [100, 50, 10]
+    assert not list(tmp_path.glob("*.partial")) and not list(tmp_path.glob("*.tmp"))
+
+
+def test_no_rotation_while_the_disk_refuses_the_journal(sink, tmp_path, monkeypatch):
+    """The take reaches max_take_s while its frames wait in memory (a full disk): it goes
+    on until they are on disk, then the next pose opens the next take; nothing lost."""
+    real = os.write
+    state = {"fail": False}
+
+    def write(fd, data):
+        if state["fail"]:
+            raise OSError(28, "No space left on device")
+        return real(fd, data)
+
+    monkeypatch.setattr(amass.os, "write", write)
+    monkeypatch.setattr(amass, "FLUSH_S", 0.0)
+    s = sink(tmp_path, max_take_s=1, fps=100)
+    parts = [_poses(40, t0=k * 500_000_000) for k in range(4)]  # 0, 0.5, 1.0, 1.5 s
+    feed(s, parts[0])
+    time.sleep(0.3)
+    state["fail"] = True
+    feed(s, parts[1])
+    feed(s, parts[2])  # due for a rotation: the take's frames are in memory, not yet on disk
+    time.sleep(0.3)
+    assert s.stats()["rotations"] == 0 and s.stats()["errors"] > 0
+    state["fail"] = False
+    time.sleep(0.5)  # the idle flush writes them
+    feed(s, parts[3])
+    s.stop(5.0)
+    z = _takes(tmp_path, ["take.npz", "take-2.npz"])
+    want = [p.timestamp_ns for part in parts for p in part]
+    np.testing.assert_array_equal(np.concatenate([_pose_times(v) for v in z.values()]), want)
+    assert len(_pose_times(z["take.npz"])) == 120  # longer than 1 s: held until the disk took it
+    assert s.stats()["rotations"] == 1
+
+
+def test_a_next_take_that_cannot_open_keeps_the_take(sink, tmp_path, monkeypatch):
+    real = amass.open_journal
+    calls = []
+
+    def open_journal(path, **kw):
+        calls.append(path)
+        if len(calls) == 2:  # the first rotation's
+            raise RecordingError(f"{path}: no free take name for the journal")
+        return real(path, **kw)
+
+    monkeypatch.setattr(amass, "open_journal", open_journal)
+    s = sink(tmp_path, max_take_s=1, fps=100)
+    feed(s, _poses(150))
+    s.stop(5.0)
+    z = _takes(tmp_path, ["take.npz", "take-2.npz"])
+    assert [len(v["poses"]) for v in z.values()] == [101, 49]  # retried at the next pose
+    np.testing.assert_array_equal(np.concatenate([v["timestamps_ns"] for v in z.values()]),
+                                  [p.timestamp_ns for p in _poses(150)])  # fmt: skip
+    assert s.stats()["errors"] == 1 and s.stats()["rotations"] == 1
+
+
+def _load(tmp_path, text):
+    from mocapd.daemon.config import load_config
+
+    p = tmp_path / "c.toml"
+    p.write_text('[[cameras]]\nname = "cam0"\nkind = "fake"\n' + textwrap.dedent(text))
+    return load_config(p, check_files=True)
+
+
+@pytest.mark.parametrize("value,why", [("-1", "greater than or equal to 0"), ("0.5", "a take is at least 1 s long"),
+                                       ("inf", "finite number"), ("nan", "finite number"), ('"1h"', "valid number")])
+def test_max_take_s_is_refused_when_invalid(tmp_path, value, why):
+    with pytest.raises(ConfigError) as e:
+        _load(tmp_path, f'[[outputs]]\nkind = "amass"\npath = "a.npz"\nmax_take_s = {value}\n')
+    ((_f, line, key, msg),) = e.value.problems
+    assert (line, key) == (7, "outputs[0].max_take_s") and why in msg, msg
+
+
+def test_max_take_s_is_an_amass_key(tmp_path):
+    cfg = _load(tmp_path, '[[outputs]]\nkind = "amass"\npath = "a.npz"\nmax_take_s = 0\n'
+                '[[outputs]]\nkind = "amass"\npath = "b.npz"\nmax_take_s = 3600\n'
+                '[[outputs]]\nkind = "amass"\npath = "c.npz"\n')  # fmt: skip
+    assert [o.max_take_s for o in cfg.outputs] == [0, 3600, 900]
+    for kind in ("bvh", "vmc"):
+        path = 'path = "a.bvh"\n' if kind == "bvh" else ""
+        with pytest.raises(ConfigError) as e:
+            _load(tmp_path, f'[[outputs]]\nkind = "{kind}"\n{path}max_take_s = 60\n')
+        ((_f, _line, key, msg),) = e.value.problems
+        assert key == "outputs[0].max_take_s"
+        assert msg == f"a {kind} output does not use max_take_s (a key of amass outputs)"
