@@ -1,6 +1,13 @@
-"""Helpers for the outputs tests: SMPL-like rest joints, an own FK, BodyPose builders, channel configs."""
+"""Helpers for the outputs tests: SMPL-like rest joints, an own FK, BodyPose builders, channel
+configs, a child process killed mid-take."""
 
 from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -67,3 +74,19 @@ def channels(kind="maestro", n=4):
                                  unit=unit, sign=-1 if i % 3 == 2 else 1, offset=neutral, neutral=neutral,
                                  min=lo, max=hi, max_speed=speed, signal=f"S{i}" if kind == "dbc" else None))
     return out
+
+
+def sigkill_when_ready(code: str) -> None:
+    """Run ``code`` in a child Python (this checkout on its path, the tests folder its cwd) and
+    SIGKILL it once it prints "ready": a crash at a moment the child chose (its own errors go
+    to stderr, and it must exit on them rather than print "ready")."""
+    tests = Path(__file__).resolve().parent
+    env = {**os.environ, "PYTHONPATH": str(tests.parent.parent) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env, cwd=tests)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        assert proc.returncode == -signal.SIGKILL
+    finally:
+        proc.kill()

@@ -1,7 +1,6 @@
 """The AMASS sink's journal: a crash loses at most the last flush, never the take."""
 
 import os
-import signal
 import subprocess
 import sys
 import textwrap
@@ -19,7 +18,7 @@ from mocapd.drivers.outputs import amass
 from mocapd.drivers.outputs.amass import AmassWriter, journal_of, read_journal, recover
 
 sys.path.insert(0, str(Path(__file__).parent))
-from outputs_common import make_pose, random_pose_aa  # noqa: E402
+from outputs_common import make_pose, random_pose_aa, sigkill_when_ready  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,16 +56,7 @@ def _crashed_take(tmp_path: Path, n: int) -> Path:
         print("ready", flush=True)
         time.sleep(60)
     """)
-    env = {**os.environ, "PYTHONPATH": str(ROOT.parent) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env,
-                            cwd=ROOT / "tests")  # fmt: skip
-    try:
-        assert proc.stdout.readline().strip() == "ready"  # (the child's errors: on stderr)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
-        assert proc.returncode == -signal.SIGKILL
-    finally:
-        proc.kill()
+    sigkill_when_ready(code)
     return tmp_path / "take.npz"
 
 

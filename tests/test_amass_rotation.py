@@ -3,8 +3,6 @@ poses go on in the next take name; none lost or duplicated, and a crash at the b
 loses nothing already flushed."""
 
 import os
-import signal
-import subprocess
 import sys
 import textwrap
 import threading
@@ -21,7 +19,7 @@ from mocapd.drivers.outputs import amass
 from mocapd.drivers.outputs.amass import journal_of
 
 sys.path.insert(0, str(Path(__file__).parent))
-from outputs_common import make_pose, random_pose_aa  # noqa: E402
+from outputs_common import make_pose, random_pose_aa, sigkill_when_ready  # noqa: E402
 from test_amass_journal import _poses  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -193,16 +191,7 @@ def _crash_after_a_rotation(tmp_path: Path, n: int) -> None:
         print("ready", flush=True)
         time.sleep(60)
     """)
-    env = {**os.environ, "PYTHONPATH": str(ROOT.parent) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True, env=env,
-                            cwd=ROOT / "tests")  # fmt: skip
-    try:
-        assert proc.stdout.readline().strip() == "ready"  # (the child's errors: on stderr)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
-        assert proc.returncode == -signal.SIGKILL
-    finally:
-        proc.kill()
+    sigkill_when_ready(code)
 
 
 def test_a_crash_right_after_a_rotation_loses_nothing_flushed(sink, tmp_path):
