@@ -429,6 +429,12 @@ class Service:
                 self.pipeline.estop(latched=True)
             if self.reload_requested:
                 self.reload_requested = False
+                if wd and self.pipeline is not None and self.pipeline.frames_flowing(wd):
+                    # a ping as the reload starts, while the old pipeline still flows: the
+                    # reload's own time (teardown, build, the collection of the old pipeline)
+                    # then counts from it, not from up to an interval before
+                    next_wd = now + wd
+                    self.notify.watchdog()
                 if self.reload():
                     next_status = now
                 else:  # its "reload refused: ..." STATUS= stays up for an interval
