@@ -25,6 +25,7 @@ or clears (``E-STOP LATCHED (<reason>)`` while it holds), ``WATCHDOG=1`` every h
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import os
 import select
@@ -167,6 +168,7 @@ class Service:
         self.reload_requested = False
         self.estop_requested = False
         self._building_fanout = None  # the fan-out a build has made, before the pipeline is ours
+        self._gc_frozen = False  # gc.freeze() at start-up (startup, _unfreeze)
         self._estop_carry = False  # latched by this service (SIGUSR1, socket, page) or over a reload
         self._estop_carry_reason = ""
         self._estop_shown = False  # what the preview page and STATUS= were last told
@@ -319,6 +321,13 @@ class Service:
         # it opens a port or a device (both would drive the actuators, one e-stop reaching one)
         self._start_control()
         self._start_preview(self.cfg)
+        # What exists now (modules, the config) is exempt from the cycle collector until the
+        # shutdown: the collection each reload makes of the replaced pipeline
+        # (release_freed_memory) then walks only what came after, a pipeline's objects, not
+        # the whole heap (numpy, numba, onnxruntime: ~50-70 ms; a test process's far more)
+        if not self._gc_frozen:
+            gc.freeze()
+            self._gc_frozen = True
         self.pipeline = self._build(self.cfg)
         self._start_metrics(self.cfg)
         log.info("mocapd running (pid %d, config %s)", os.getpid(), self.cfg.source)
@@ -522,6 +531,7 @@ class Service:
                 self.control.stop()
                 self.control = None
             self.notify.close()  # nothing was started (e.g. the config was refused)
+            self._unfreeze()
             return True
         log.info("shutting down%s", " (forced)" if self.force_exit else "")
         self.notify.stopping()
@@ -541,5 +551,13 @@ class Service:
                 log.warning("preview did not stop within the shutdown limit (left behind)")
             self.preview = None
         self.notify.close()
+        self._unfreeze()
         log.info("stopped in %.2f s%s", time.monotonic() - t0, "" if ok else " (not everything finished in time)")
         return ok
+
+    def _unfreeze(self) -> None:
+        """The heap frozen at start-up back under the cycle collector (a process that runs
+        another service, or goes on without one, collects as before)."""
+        if self._gc_frozen:
+            gc.unfreeze()
+            self._gc_frozen = False

@@ -148,3 +148,31 @@ sys.exit(0 if peak - base > 150 and after - base < 0.3 * (peak - base) else 1)
         pytest.skip("needs /proc")
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, f"base, peak, after release (MiB), glibc: {r.stdout} {r.stderr[-2000:]}"
+
+
+def test_the_heap_before_start_up_is_frozen_until_the_shutdown(tmp_path, monkeypatch):
+    """The collection a reload makes of the replaced pipeline walks only what came after the
+    start-up (gc.freeze before the first build), not the whole heap: the reload's pause is
+    a pipeline's objects, not numpy's, numba's or a test process's (a 0.4 s watchdog test saw
+    0.42 s gaps across reloads in the full suite); the shutdown puts the heap back."""
+    import gc
+
+    from daemon_fakes import FakeRig, FakeSink, make_components, wait_until
+
+    from mocapd.daemon.service import Service
+
+    monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(tmp_path / "run"))
+    cfg = tmp_path / "m.toml"
+    cfg.write_text(CFG)
+    before = gc.get_freeze_count()
+    sink = FakeSink(queue_len=10000)
+    svc = Service(cfg, make_components(FakeRig(fps=100), [sink]), exit_when_done=False)
+    try:
+        svc.startup()
+        frozen = gc.get_freeze_count()
+        assert frozen > before
+        assert wait_until(lambda: len(sink.received) > 3)
+        assert svc.reload() and gc.get_freeze_count() <= frozen  # nothing after start-up is frozen
+    finally:
+        svc.shutdown()
+    assert gc.get_freeze_count() == 0
