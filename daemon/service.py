@@ -83,9 +83,10 @@ def release_freed_memory() -> bool:
     free back to the OS (glibc's ``malloc_trim``; False where there is none). A reload frees a
     whole pipeline at once (model sessions, decoder and frame buffers: hundreds of MB), and
     glibc keeps such memory mapped in its arenas: the daemon's RSS grew ~180 MB per SIGHUP
-    and was not reused (bench/soak.py, reloads every 30 s: 0.46 GB to 2 GB in 4 minutes)."""
+    and was not reused (bench/soak.py, reloads every 30 s: 0.46 GB to 2 GB in 4 minutes). The
+    collection walks what came after the start-up only (:meth:`Service.startup` freezes the
+    heap before the first build)."""
     import ctypes
-    import gc
 
     gc.collect()
     try:
