@@ -107,7 +107,8 @@ def _residuals_px(Rt: np.ndarray, f_px: np.ndarray, xyz: np.ndarray, xn: np.ndar
 
 
 def _jacobian(Rt: np.ndarray, xyz: np.ndarray):
-    """Normalised projections p (C, N, 2) of xyz (N, 3) and their Jacobians d p / d X (C, N, 2, 3)."""
+    """Normalised projections p (C, N, 2) of xyz (N, 3), their Jacobians d p / d X (C, N, 2, 3)
+    and the depths z (C, N) in each camera."""
     R = Rt[:, :, :3]
     Xc = xyz[None] @ np.swapaxes(R, 1, 2) + Rt[:, None, :, 3]
     z = Xc[..., 2]
@@ -119,7 +120,7 @@ def _jacobian(Rt: np.ndarray, xyz: np.ndarray):
     J_c[..., 1, 1] = 1 / z_safe
     J_c[..., 0, 2] = -p[..., 0] / z_safe
     J_c[..., 1, 2] = -p[..., 1] / z_safe
-    return p, J_c @ R[:, None]
+    return p, J_c @ R[:, None], z
 
 
 def _information(Rt: np.ndarray, f_px: np.ndarray, xyz: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -127,15 +128,15 @@ def _information(Rt: np.ndarray, f_px: np.ndarray, xyz: np.ndarray, mask: np.nda
     per metre^2: the inverse covariance of the position for 1 px of noise in every view (the
     confidences are not a noise model and are left out). Zero where xyz is not finite."""
     fin = np.isfinite(xyz).all(-1)
-    _, J = _jacobian(Rt, np.where(fin[:, None], xyz, 0.0))
+    _, J, _ = _jacobian(Rt, np.where(fin[:, None], xyz, 0.0))
     J = J * np.where(mask & fin[None], f_px[:, None], 0.0)[..., None, None]
     return (np.swapaxes(J, -1, -2) @ J).sum(0)
 
 
-def _parallax_sin2(H: np.ndarray) -> np.ndarray:
-    """(N,) sin^2(parallax / 2) = smallest / largest eigenvalue of the normal matrix H (N, 3, 3):
-    (lateral std / depth std)^2; 0 where H is singular (one view or none)."""
-    lam = np.linalg.eigvalsh(H)  # ascending
+def _parallax_sin2(lam: np.ndarray) -> np.ndarray:
+    """(N,) sin^2(parallax / 2) = smallest / largest eigenvalue of the normal matrix, from its
+    eigenvalues lam (N, 3) ascending: (lateral std / depth std)^2; 0 where it is singular
+    (one view or none)."""
     with np.errstate(divide="ignore", invalid="ignore"):
         q = lam[:, 0] / lam[:, 2]
     return np.where(lam[:, 2] > 0, np.clip(np.nan_to_num(q), 0.0, 1.0), 0.0)
@@ -156,7 +157,7 @@ def conditioning(
     used = np.asarray(used, dtype=bool).reshape(len(cams), -1)
     H = _information(_extrinsics(cams), _focal_px(cams), xyz, used)
     lam = np.linalg.eigvalsh(H)
-    par = np.degrees(2 * np.arcsin(np.sqrt(_parallax_sin2(H))))
+    par = np.degrees(2 * np.arcsin(np.sqrt(_parallax_sin2(lam))))
     with np.errstate(divide="ignore"):
         std = float(noise_px) / np.sqrt(np.maximum(lam[:, 0], 0.0))
     one = used.sum(0) < 2  # (rank 2 at most: rounding leaves a tiny smallest eigenvalue)
@@ -178,7 +179,7 @@ def _gauss_newton(Rt, xn, w, xyz, iters: int):
     """Minimise sum_c w_c^2 |proj_c(X) - x_c|^2 over X, batched over N (few iterations): the
     squared weights, as the weighted DLT rows (w_c times each view's equations) have them."""
     for _ in range(iters):
-        p, J = _jacobian(Rt, xyz)  # (C, N, 2), (C, N, 2, 3)
+        p, J, _ = _jacobian(Rt, xyz)  # (C, N, 2), (C, N, 2, 3)
         r = np.nan_to_num(p - xn)  # (C, N, 2)
         ww = (w**2)[..., None, None]
         H = np.einsum("cnak,cnal->nkl", J * ww, J) + 1e-12 * np.eye(3)
@@ -214,7 +215,7 @@ def _deletion_error_px(Rt, f_px, xn, w, xyz):
     to blame: 1/sqrt(2) of it; a direction only the view itself determines (leverage 1)
     cannot show an error and is not counted.
     """
-    p, J = _jacobian(Rt, xyz)  # (C, N, 2), (C, N, 2, 3)
+    p, J, z = _jacobian(Rt, xyz)  # (C, N, 2), (C, N, 2, 3), (C, N)
     J = J * f_px[:, None, None, None]  # pixels per metre
     r = np.nan_to_num((p - xn) * f_px[:, None, None])  # (C, N, 2) pixels
     ww = np.where(w > 0, w, 0.0) ** 2
@@ -225,7 +226,6 @@ def _deletion_error_px(Rt, f_px, xn, w, xyz):
     proj = np.einsum("cnab,cna->cnb", U, r)  # r in the eigenbasis
     keep = mu > 1e-6  # a direction the view alone determines cannot show its error
     d2 = np.where(keep, proj**2 / np.where(keep, mu, 1.0), 0.0).sum(-1)
-    z = (np.einsum("cij,nj->cni", Rt[:, :, :3], xyz) + Rt[:, None, :, 3])[..., 2]
     return np.where(z > 0, np.sqrt(d2), np.inf)
 
 
@@ -360,7 +360,7 @@ def triangulate(
     # 4. parallax: the depth of nearly parallel rays is barely determined.
     factor = np.ones(N)
     if full_parallax_deg > 0:
-        q = _parallax_sin2(_information(Rt, f_px, xyz, used))
+        q = _parallax_sin2(np.linalg.eigvalsh(_information(Rt, f_px, xyz, used)))
         factor = _parallax_factor(q, min_parallax_deg, full_parallax_deg)
         used &= (factor > 0)[None]
     n_used = used.sum(0)
