@@ -389,14 +389,17 @@ def correct_swaps(
     right) point pairs (``groups``, e.g. the legs) whose observations sit more than the
     outlier threshold (as in :func:`triangulate`) from that reference, and less than
     ``ratio`` times as far once the view's left and right are exchanged, is exchanged.
-    One (view, group) per round, the clearest first, until none qualifies. Needs three or
-    more views (with two, neither can be told to be the wrong one).
+    One (view, group) per round, the clearest first, until none qualifies.
 
     ``prior`` (N, 3): where the points were a moment ago (the previous frame set's fused
     keypoints, world frame; NaN = unknown). With three views a swapped ray can agree with
     another view's, so the others' DLT may blame the right view; an exchange is not made
     when the view's group as it is lies closer to the prior's projection than exchanged
     (over the pairs whose both points the prior knows, at least two).
+
+    Two views (:func:`_correct_swaps_two`) need the prior: the views can show that their
+    labels disagree, never which of them is wrong (exchanging either gives the same points,
+    named the other way round), so the prior names them; without one nothing is changed.
 
     uv (C, N, 2) pixels, conf (C, N); -> (uv, conf) with the swaps undone (copies) and
     ``swapped (C, G)`` bool.
@@ -405,6 +408,8 @@ def correct_swaps(
     uv = np.array(uv, dtype=np.float64)
     conf = np.array(conf, dtype=np.float64)
     swapped = np.zeros((C, len(groups)), dtype=bool)
+    if C == 2 and groups and prior is not None:
+        return _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, prior, swapped)
     if C < 3 or not groups:
         return uv, conf, swapped
     idx = np.array(sorted({i for g in groups for pair in g for i in pair}))
@@ -468,6 +473,67 @@ def correct_swaps(
         swapped[v, gi] = ~swapped[v, gi]
     return uv, conf, swapped
 
+
+def _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, prior, swapped):
+    """:func:`correct_swaps` for two views (uv, conf already copies; prior (N, 3) given).
+
+    Per group, over the points that both views see together with their partners (at least
+    two): the group triangulated as it is and with view 1's left and right exchanged, each
+    scored by its reprojection errors relative to the outlier threshold (as in
+    :func:`triangulate`), the mean over both views. The exchange must explain the views
+    better than the labels as they are, and either the labels as they are fail the threshold
+    while the exchange errs less than ``ratio`` times as much (the views see different legs
+    under one name), or the exchanged points lie less than ``ratio`` times as far from the
+    prior as the points as they are (mean distance over the points whose partners the prior
+    also knows, at least two): two views can agree within the threshold on a left and a right
+    ray when the legs lie along the cameras' epipolar lines. The prior also decides which
+    view is exchanged: the one whose labels leave the points farther from it."""
+    Rt = _extrinsics(cams)
+    f_px = _focal_px(cams)
+    thr = _thresholds(cams, max_error_px)[:, None]
+    Xp = np.asarray(prior, dtype=np.float64)
+    for gi, g in enumerate(groups):
+        idx = np.array([a for a, _ in g] + [b for _, b in g])
+        n = len(g)
+        partner = np.r_[n : 2 * n, 0:n]
+        xn = undistort_views(cams, uv[:, idx])
+        w = np.where(np.isfinite(xn).all(-1) & (conf[:, idx] > min_conf), conf[:, idx], 0.0)
+        both = (w > 0).all(0)
+        sel = np.flatnonzero(both & both[partner])
+        if sel.size < 2:
+            continue
+        pos = np.full(2 * n, -1)
+        pos[sel] = np.arange(sel.size)
+        part = pos[partner[sel]]  # each selected point's partner, in sel's order
+        xs, ws = xn[:, sel], w[:, sel]
+        x_ex, w_ex = xs.copy(), ws.copy()
+        x_ex[1], w_ex[1] = xs[1, part], ws[1, part]
+        X_as = _dlt(Rt, xs, ws)
+        X_ex = _dlt(Rt, x_ex, w_ex)  # named as view 0 names them
+        fin = np.isfinite(X_as).all(-1) & np.isfinite(X_ex).all(-1)
+        if fin.sum() < 2:
+            continue
+        e_as, z_as = _residuals_px(Rt, f_px, np.where(fin[:, None], X_as, 0.0), xs)
+        e_ex, z_ex = _residuals_px(Rt, f_px, np.where(fin[:, None], X_ex, 0.0), x_ex)
+        s_as = float(np.where(z_as > 0, e_as / thr, np.inf)[:, fin].mean())
+        s_ex = float(np.where(z_ex > 0, e_ex / thr, np.inf)[:, fin].mean())
+        if not s_ex < s_as:
+            continue
+        P = Xp[idx[sel]]
+        known = fin & fin[part] & np.isfinite(P).all(-1) & np.isfinite(P[part]).all(-1)
+        if known.sum() < 2:
+            continue
+        d_as = float(np.linalg.norm(X_as[known] - P[known], axis=-1).mean())
+        d_v0 = float(np.linalg.norm(X_ex[known] - P[known], axis=-1).mean())  # view 0 names them right
+        d_v1 = float(np.linalg.norm(X_ex[part][known] - P[known], axis=-1).mean())  # view 1 does
+        if not ((s_as > 1.0 and s_ex < ratio * s_as) or min(d_v0, d_v1) < ratio * d_as):
+            continue
+        v = 1 if d_v0 <= d_v1 else 0
+        for a, b in g:
+            uv[v, [a, b]] = uv[v, [b, a]]
+            conf[v, [a, b]] = conf[v, [b, a]]
+        swapped[v, gi] = True
+    return uv, conf, swapped
 
 def reprojection_error(
     cams: list[CameraModel], xyz: np.ndarray, uv: np.ndarray, conf: np.ndarray | None = None

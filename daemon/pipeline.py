@@ -1073,9 +1073,10 @@ class Pipeline:
         cams = [self.calibration[n] for n in names]
         uv = np.stack([kps[n].uv_px for n in names])
         conf = np.stack([kps[n].conf for n in names])
-        if self.comp.correct_swaps is not None and len(names) >= 3:
+        if self.comp.correct_swaps is not None and len(names) >= 2:
             # a view that took the left leg (arm, eye) for the right one, as the others see it
-            # (and as it is not where the body just was: the previous set's fused keypoints)
+            # (and as it is not where the body just was: the previous set's fused keypoints);
+            # with two views only that prior can say which of them it was
             prior = None
             if self._swap_prior is not None and 0 < ts - self._swap_prior[0] <= SWAP_PRIOR_MAX_NS:
                 prior = self._swap_prior[1]

@@ -365,13 +365,105 @@ def test_correct_swaps_undoes_one_views_left_right_exchange():
     assert not sw[1, 0] and np.array_equal(out[1], bad[1])  # view 1 as it is matches the prior
     _, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=np.full((26, 3), np.nan))
     assert sw[1, 0] and sw.sum() == 1  # a prior that knows nothing changes nothing
-    # two views: neither can be told to be the wrong one; nothing is changed
+    # two views and no prior: neither can be told to be the wrong one; nothing is changed
     cams = ring_rig(2)
     uv = _observations(cams, X, 0.7, rng)
     for a, b in SWAP_GROUPS[0]:
         uv[1, [a, b]] = uv[1, [b, a]]
     out, _, sw = correct_swaps(cams, uv, np.full((2, 26), 0.9), SWAP_GROUPS)
     assert not sw.any() and np.array_equal(out, uv)
+
+
+def _exchanged(uv, view, group):
+    out = uv.copy()
+    for a, b in group:
+        out[view, [a, b]] = uv[view, [b, a]]
+    return out
+
+
+def test_correct_swaps_two_views_the_prior_names_the_wrong_view():
+    """Two views whose leg labels disagree (their rays miss each other by far more than the
+    outlier threshold) cannot say which of them is wrong: exchanging either gives the same
+    points, named the other way round. Where the body just was (the prior) names it; a prior
+    that knows nothing, or none, changes nothing."""
+    from mocapd.calibration.triangulate import correct_swaps
+    from mocapd.daemon.pipeline import SWAP_GROUPS
+
+    rng = np.random.default_rng(11)
+    X = _person()
+    cams = ring_rig(4)[:2]  # 90 degrees apart
+    uv = _observations(cams, X, 0.7, rng)
+    conf = np.full((2, 26), 0.9)
+    legs = SWAP_GROUPS[0]
+    for v in (0, 1):
+        bad = _exchanged(uv, v, legs)
+        xyz_bad, _, _ = triangulate(cams, bad, conf)  # (the test can fail: as it is, the legs are lost)
+        e_bad = np.linalg.norm(xyz_bad - X, axis=1)[[i for p in legs for i in p]]
+        assert not (e_bad < 0.05).any(), e_bad  # (NaN: not triangulated)
+        fixed, fconf, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=X + 0.02)
+        assert sw[v, 0] and sw.sum() == 1, sw
+        np.testing.assert_array_equal(fixed, uv)
+        xyz, _, _ = triangulate(cams, fixed, fconf)
+        assert np.linalg.norm(xyz - X, axis=1).max() < 0.01
+        for prior in (None, np.full((26, 3), np.nan)):
+            out, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=prior)
+            assert not sw.any() and np.array_equal(out, bad)
+    # a prior the body has moved 25 cm from is no nearer the exchanged points than half the
+    # mixed ones' distance: only views that disagree beyond the threshold (here the mixed rays
+    # miss by ~35 px, so 20 px but not the default 58) are exchanged, the prior naming the view
+    bad = _exchanged(uv, 1, legs)
+    stale = X + [0.25, 0.0, 0.0]
+    _, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=stale, max_error_px=20.0)
+    assert sw[1, 0] and sw.sum() == 1, sw
+    out, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=stale)
+    assert not sw.any() and np.array_equal(out, bad)
+    # views that agree are left alone, however far the prior (a body that moved fast), when
+    # the prior names the legs the other way round, and when it has them where a mix-up of
+    # the views' labels would put them (an exchange must also explain the views better)
+    mirrored = X.copy()
+    for a, b in legs:
+        mirrored[[a, b]] = X[[b, a]]
+    mixed, _, _ = triangulate(cams, _exchanged(uv, 1, legs), conf, min_parallax_deg=0, full_parallax_deg=0)
+    for prior in (X + 0.05, X + 0.3, mirrored, mixed):
+        out, _, sw = correct_swaps(cams, uv, conf, SWAP_GROUPS, prior=prior)
+        assert not sw.any() and np.array_equal(out, uv)
+
+
+def test_correct_swaps_two_views_that_agree_on_the_wrong_legs():
+    """Legs side by side along the baseline of two cameras lie nearly in one epipolar plane:
+    a left and a right ray almost meet, so two views with opposite labels agree within the
+    threshold on points at a wrong depth. The prior tells: the exchanged points, which also
+    reproject better, lie where the body just was, the mixed ones not. A prior as far from
+    either (a stale one) changes nothing."""
+    from mocapd.calibration.triangulate import correct_swaps
+    from mocapd.daemon.pipeline import SWAP_GROUPS
+
+    legs = SWAP_GROUPS[0]
+    b = np.array([1.0, 0.0, 0.0])  # the baseline's direction
+    X = _person()
+    left = [i for i, _ in legs]
+    X[left] = X[[j for _, j in legs]] + 0.25 * b + [0.0, 0.04, 0.0]  # 25 cm beside its right one, 4 cm up
+    K = np.array([[1400.0, 0, 540], [0, 1400.0, 960], [0, 0, 1]])
+    cams = [CameraModel(f"cam{i}", K, np.zeros(5), (1080, 1920)).look_at([x, 1.2, 3.5], [0.0, 0.9, 0.0])
+            for i, x in enumerate((-0.6, 0.6))]  # fmt: skip
+    rng = np.random.default_rng(2)
+    uv = _observations(cams, X, 0.3, rng)
+    conf = np.full((2, 26), 0.9)
+    bad = _exchanged(uv, 1, legs)
+    xyz_bad, _, used = triangulate(cams, bad, conf)
+    idx = [i for p in legs for i in p]
+    assert used[:, idx].all()  # consistent: kept by the triangulation ...
+    assert np.linalg.norm(xyz_bad[idx] - X[idx], axis=1).min() > 0.3  # ... far from the legs
+    out, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS)
+    assert not sw.any()  # geometry alone cannot see it
+    fixed, fconf, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=X + 0.03)
+    assert sw[1, 0] and sw.sum() == 1, sw
+    np.testing.assert_array_equal(fixed, uv)
+    # the right labels stay, with the prior a few cm off
+    out, _, sw = correct_swaps(cams, uv, conf, SWAP_GROUPS, prior=X - 0.03)
+    assert not sw.any() and np.array_equal(out, uv)
+    out, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=X + np.array([0.0, 0.0, 1.5]))
+    assert not sw.any() and np.array_equal(out, bad)
 
 
 def _cli(capsys, *argv):

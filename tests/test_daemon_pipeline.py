@@ -257,24 +257,26 @@ def test_the_rigs_parallax_settings_reach_the_triangulation():
     assert got[0] == {"full_parallax_deg": 20.0, "min_parallax_deg": 5.0}
 
 
-def test_left_right_swaps_are_undone_before_triangulation_and_counted():
-    """With 3+ calibrated views the fusion asks correct_swaps first, triangulates what it
-    returns and counts each undone swap per camera and group in stats()["swaps"]."""
+@pytest.mark.parametrize("n_cams", [2, 3])
+def test_left_right_swaps_are_undone_before_triangulation_and_counted(n_cams):
+    """With 2+ calibrated views the fusion asks correct_swaps first (with the previous set's
+    fused keypoints as its prior), triangulates what it returns and counts each undone swap
+    per camera and group in stats()["swaps"]."""
     from mocapd.daemon.pipeline import SWAP_GROUPS
 
-    names = ["cam0", "cam1", "cam2"]
+    names = [f"cam{i}" for i in range(n_cams)]
     rig = FakeRig(fps=100)
     fitter = FakeFitter()
     comp = make_components(rig, [FakeSink(queue_len=1000)], fitter, calibration_for(names))
-    seen = []
-
-    priors = []
+    seen, priors = [], []
 
     def swaps(cams, uv, conf, groups, prior=None):
-        assert groups is SWAP_GROUPS and len(cams) == 3
+        assert groups is SWAP_GROUPS and len(cams) >= 2
         priors.append(prior)
         sw = np.zeros((len(cams), len(groups)), bool)
-        sw[1, 0] = True  # "cam1 had its legs exchanged"
+        have = [c.name for c in cams]
+        if "cam1" in have:  # "cam1 had its legs exchanged"
+            sw[have.index("cam1"), 0] = True
         return uv + 1000.0, conf, sw
 
     def tri(cams, uv, conf, min_views=2, **kw):
@@ -282,17 +284,18 @@ def test_left_right_swaps_are_undone_before_triangulation_and_counted():
         return fake_triangulate(cams, uv, conf, min_views)
 
     comp.correct_swaps, comp.triangulate = swaps, tri
-    pipe = Pipeline(config(3, calibrated=True), comp)
+    pipe = Pipeline(config(n_cams, calibrated=True), comp)
     pipe.start()
-    assert wait_until(lambda: len(fitter.fits) > 5)
-    assert pipe.stop(3)
+    try:
+        assert wait_until(lambda: len(fitter.fits) > 5)
+    finally:
+        assert pipe.stop(3)
     n = pipe.stats()["swaps"]["cam1:legs"]
     assert n >= 5 and set(pipe.stats()["swaps"]) == {"cam1:legs"}
-    # a set of 3 views was triangulated as correct_swaps returned it (one per count); a set
-    # that a late camera left with 2 views (a loaded machine) has no swap check, as it must
-    full = [u for u in seen if len(u) == 3]
-    assert len(full) >= n and all((u - BASE_UV >= 1000.0).all() for u in full)
-    assert all((np.abs(u - BASE_UV) < 1000.0).all() for u in seen if len(u) < 3)
+    # every set (with 3 cameras also one of 2 that a late camera left on a loaded
+    # machine) was triangulated as correct_swaps returned it
+    assert len(seen) >= n and all((u - BASE_UV >= 1000.0).all() for u in seen)
+    assert any(len(u) == n_cams for u in seen)
     # from the second set on, the previous set's fused keypoints (world frame) come along
     assert priors[0] is None and any(p is not None and p.shape == (26, 3) for p in priors[1:])
 
