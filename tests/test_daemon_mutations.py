@@ -474,15 +474,18 @@ def _swap_spy():
     return calls, swaps
 
 
-def test_two_views_are_never_checked_for_left_right_swaps():
-    """With two views neither can be blamed for a swap, so nothing changes (docs)."""
+def test_two_views_are_checked_for_left_right_swaps_with_the_previous_set_as_prior():
+    """With two views only where the body just was can name the view whose labels are wrong
+    (docs): every set is checked, from the second on with the previous set's keypoints."""
     calls, swaps = _swap_spy()
     fitter = FakeFitter()
     comp = make_components(FakeRig(fps=50, n_frames=10, file_time=True), [FakeSink(queue_len=100)], fitter,
                            calibration_for(["cam0", "cam1"]))
     comp.correct_swaps = swaps
-    res = _replay(config(2, calibrated=True), comp)
-    assert len(res) == 10 and all(f == ("world", ("cam0", "cam1")) for f in fitter.fits) and calls == []
+    res = _replay(config(2, calibrated=True, filter={"max_jump_m": 0}), comp)
+    assert len(res) == 10 and all(f == ("world", ("cam0", "cam1")) for f in fitter.fits)
+    assert len(calls) == 10 and calls[0] is None
+    assert all(p is not None and p.shape == (26, 3) and np.isfinite(p).all() for p in calls[1:])
 
 
 @pytest.mark.parametrize("fps,prior_on_second", [(10.0, True), (5.0, False)])
