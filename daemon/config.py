@@ -109,7 +109,7 @@ class FittingConfig(Section):
     w_shape: float = Field(4.78, ge=0, description="weight of the shape prior Lshape")
     w_temporal: float = Field(1.0, ge=0, description="weight of the pull towards the previous frame's pose (per rad^2)")
     fit_shape: bool = Field(True, description="optimise betas (else keep them fixed)")
-    min_conf: float = Field(0.2, ge=0, le=1, description="keypoints below this confidence are treated as missing")
+    min_conf: float = Field(0.2, ge=0, le=1, description="keypoints at or below this confidence are treated as missing")
     compile: Literal["background", "wait"] = Field("background", description='live runs: "background" compiles the fitting kernels in a thread and fits on the numpy path (a few ms a frame) until they are ready; "wait" compiles before the first frame. Replay, mocapd fit and the bench always wait (deterministic output); `mocapd warm` fills the cache ahead')
 
 
