@@ -94,12 +94,27 @@ class CameraModel:
         """(..., 3) camera metres → (..., 3) world metres."""
         return (np.asarray(X_cam) - self.t) @ self.R
 
+    def _skew_free(self) -> tuple[np.ndarray, float]:
+        """(K without its skew, the skew K[0, 1]). OpenCV's camera model has no skew
+        (``projectPoints`` and ``undistortPoints`` read fx, fy, cx, cy only), so the skew is
+        applied here, around OpenCV: u = fx x_d + skew y_d + cx, y_d = (v - cy) / fy."""
+        skew = float(self.K[0, 1])
+        if skew == 0.0:
+            return self.K, 0.0
+        K0 = self.K.copy()
+        K0[0, 1] = 0.0
+        return K0, skew
+
     def project_cam(self, X_cam: np.ndarray) -> np.ndarray:
         """(..., 3) camera-frame points → (..., 2) distorted pixels."""
         X = np.asarray(X_cam, dtype=np.float64)
         shape = X.shape[:-1]
-        uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, self.dist)
-        return uv.reshape(*shape, 2)
+        K0, skew = self._skew_free()
+        uv, _ = cv2.projectPoints(X.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K0, self.dist)
+        uv = uv.reshape(*shape, 2)
+        if skew:
+            uv[..., 0] += skew * (uv[..., 1] - self.K[1, 2]) / self.K[1, 1]
+        return uv
 
     def project(self, X_world: np.ndarray) -> np.ndarray:
         """(..., 3) world points → (..., 2) distorted pixels."""
@@ -109,7 +124,11 @@ class CameraModel:
         """(..., 2) distorted pixels → (..., 2) normalised image coordinates (x/z, y/z)."""
         uv = np.asarray(uv_px, dtype=np.float64)
         shape = uv.shape[:-1]
-        n = cv2.undistortPoints(uv.reshape(-1, 1, 2), self.K, self.dist)
+        K0, skew = self._skew_free()
+        if skew:
+            uv = uv.copy()
+            uv[..., 0] -= skew * (uv[..., 1] - self.K[1, 2]) / self.K[1, 1]
+        n = cv2.undistortPoints(uv.reshape(-1, 1, 2), K0, self.dist)
         return n.reshape(*shape, 2)
 
     def unproject(self, uv_px: np.ndarray, depth_m: np.ndarray | float) -> np.ndarray:
@@ -117,9 +136,6 @@ class CameraModel:
         n = self.undistort_points(uv_px)
         z = np.asarray(depth_m, dtype=np.float64)[..., None]
         return np.concatenate([n * z, z], axis=-1)
-
-    def undistort_image(self, image: np.ndarray) -> np.ndarray:
-        return cv2.undistort(image, self.K, self.dist)
 
     def with_pose(self, R: np.ndarray, t: np.ndarray) -> CameraModel:
         return CameraModel(self.name, self.K, self.dist, self.size_wh, R, t)

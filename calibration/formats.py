@@ -223,6 +223,8 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
             raise ConfigError(f"{p}: camera {name!r}: missing or bad value: {e}") from e
         # r11 r12 r13 are the first column: camera → world rotation.
         R_c2w_qtm = np.array(r).reshape(3, 3).T
+        if (why := _not_a_rotation(R_c2w_qtm)) is not None:
+            raise ConfigError(f"{p}: camera {name!r}: <transform> r11..r33 {why}")
         R_qtm2cv = np.diag([1.0, -1.0, -1.0])  # π about the camera x axis
         R_w2c = R_qtm2cv @ R_c2w_qtm.T
         R_w2c = _nearest_rotation(R_w2c)
@@ -261,7 +263,9 @@ def _camera_from_table(key: str, table: Mapping, source: str) -> CameraModel:
         dist = np.array(table.get("distortions", [0.0, 0.0, 0.0, 0.0]), dtype=np.float64).ravel()
         rvec = np.array(table.get("rotation", [0.0, 0.0, 0.0]), dtype=np.float64)
         if rvec.shape == (3, 3):  # some writers store the matrix itself
-            R = rvec
+            if (why := _not_a_rotation(rvec)) is not None:
+                raise ConfigError(f"{where}: camera {name!r}: rotation {why}")
+            R = _nearest_rotation(rvec) if np.all(np.isfinite(rvec)) else rvec
         else:
             R = cv2.Rodrigues(rvec.reshape(3))[0]
         t = np.array(table.get("translation", [0.0, 0.0, 0.0]), dtype=np.float64).ravel()
@@ -278,6 +282,22 @@ def _camera_from_table(key: str, table: Mapping, source: str) -> CameraModel:
         raise
     except (KeyError, IndexError, TypeError, ValueError, cv2.error) as e:
         raise ConfigError(f"{where}: bad camera table: {e}") from e
+
+
+ROTATION_TOL = 1e-3  # |R^T R - I| allowed in a file's rotation matrix (values printed to ~6 digits)
+
+
+def _not_a_rotation(M: np.ndarray) -> str | None:
+    """Why a file's 3x3 matrix is no rotation (None when it is one, to ROTATION_TOL): not
+    finite, not orthonormal, or a mirror (determinant -1, which no camera pose is)."""
+    if not np.all(np.isfinite(M)):
+        return None  # (the caller reports non-finite values itself)
+    err = float(np.abs(M.T @ M - np.eye(3)).max())
+    if err > ROTATION_TOL:
+        return f"is not a rotation matrix (R^T R differs from I by {err:.3g})"
+    if np.linalg.det(M) < 0:
+        return "is a reflection, not a rotation (determinant -1: a mirrored or left-handed frame)"
+    return None
 
 
 def _nearest_rotation(M: np.ndarray) -> np.ndarray:

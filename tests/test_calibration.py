@@ -504,3 +504,71 @@ def test_cli_import_qca_refuses_bad_binning_and_out(tmp_path, capsys):
     save_calibration(ring_rig(1), out)
     assert _cli(capsys, "calibrate", "import-qca", qca, "--binning", "2", "--out", out)[0] == 0
     assert load_calibration(out)["cam02"].size_wh == (544, 960)
+
+
+# ------------------------------------------------------------- skew, rotations in files
+def _opencv_distort(x, y, d):
+    """OpenCV's documented distortion model (k1, k2, p1, p2, k3) on normalised coordinates."""
+    k1, k2, p1, p2, k3 = d
+    r2 = x * x + y * y
+    radial = 1 + k1 * r2 + k2 * r2 * r2 + k3 * r2 * r2 * r2
+    return x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x), y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+
+
+def test_a_skewed_camera_projects_undistorts_and_triangulates_with_its_skew():
+    """OpenCV's projectPoints / undistortPoints ignore K[0, 1]; a calibration with skew (a
+    Qualisys file may carry one) is projected as its K says: u = fx x_d + skew y_d + cx."""
+    rng = np.random.default_rng(4)
+    base = ring_rig(3)
+    skew = 6.0
+    cams = []
+    for c in base:
+        K = c.K.copy()
+        K[0, 1] = skew
+        cams.append(CameraModel(c.name, K, c.dist, c.size_wh, c.R, c.t))
+    X = rng.uniform([-0.5, 0.2, -0.5], [0.5, 1.8, 0.5], (40, 3))
+    for c in cams:
+        Xc = c.world_to_cam(X)
+        xd, yd = _opencv_distort(Xc[:, 0] / Xc[:, 2], Xc[:, 1] / Xc[:, 2], c.dist)
+        K = c.K
+        want = np.stack([K[0, 0] * xd + skew * yd + K[0, 2], K[1, 1] * yd + K[1, 2]], -1)
+        np.testing.assert_allclose(c.project(X), want, atol=1e-6)
+        np.testing.assert_allclose(c.undistort_points(want), Xc[:, :2] / Xc[:, 2:], atol=1e-7)
+        # (the test can fail: ignoring the skew moves points at the image's top and bottom)
+        K0 = c.K.copy()
+        K0[0, 1] = 0.0
+        assert np.abs(CameraModel(c.name, K0, c.dist, c.size_wh, c.R, c.t).project(X) - want).max() > 1.0
+    xyz, _, used = triangulate(cams, np.stack([c.project(X) for c in cams]), None)
+    assert used.all() and np.linalg.norm(xyz - X, axis=1).max() < 1e-6
+
+
+def test_a_file_rotation_that_is_no_rotation_is_refused(tmp_path):
+    """A mirrored (determinant -1) or non-orthonormal rotation in a calibration file is
+    refused naming the camera; it had been turned silently into some rotation."""
+    cams = [c.transform_world(Z_UP_TO_Y_UP.T) for c in ring_rig(2, size=(1088, 1920))]
+    xml = _qca_xml(cams)
+    p = tmp_path / "rig.qca.txt"
+    m = re.search(r'r11="([^"]+)" r12="([^"]+)" r13="([^"]+)"', xml)
+    mirrored = xml.replace(m.group(0), f'r11="{-float(m.group(1))!r}" r12="{-float(m.group(2))!r}" '
+                                       f'r13="{-float(m.group(3))!r}"', 1)  # one axis flipped
+    p.write_text(mirrored)
+    with pytest.raises(ConfigError, match=r"camera 'cam01': <transform> r11\.\.r33 is a reflection"):
+        import_qca(p)
+    p.write_text(xml.replace(m.group(0), f'r11="{2 * float(m.group(1))!r}" r12="{m.group(2)}" r13="{m.group(3)}"', 1))
+    with pytest.raises(ConfigError, match="cam01.*is not a rotation matrix"):
+        import_qca(p)
+    p.write_text(xml)
+    assert set(import_qca(p)) == {"cam01", "cam02"}
+    # a calibration TOML that stores the matrix itself: a mirror refused, print rounding healed
+    c = ring_rig(1)[0]
+    table = {"name": "cam01", "size": list(c.size_wh), "matrix": c.K.tolist(), "distortions": c.dist.tolist(),
+             "translation": c.t.tolist()}
+    for R, ok in ((c.R, True), (np.round(c.R, 5), True), (np.diag([1.0, 1.0, -1.0]) @ c.R, False)):
+        d = {"cam01": {**table, "rotation": np.asarray(R).tolist()}}
+        if ok:
+            got = calibration_from_dict(d)[0]["cam01"].R
+            np.testing.assert_allclose(got.T @ got, np.eye(3), atol=1e-12)
+            np.testing.assert_allclose(got, c.R, atol=1e-4)
+        else:
+            with pytest.raises(ConfigError, match=r"\[cam01\]: camera 'cam01': rotation is a reflection"):
+                calibration_from_dict(d)
