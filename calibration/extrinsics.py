@@ -40,6 +40,17 @@ from mocapd.calibration.intrinsics import (
 
 log = logging.getLogger(__name__)
 
+# Standard deviations of the prior on what ``refine_intrinsics`` moves: focal lengths (relative),
+# principal point (in focal lengths), k1 and k2, p1 and p2. Board views that never reach the
+# image's edges do not determine the distortion (any k1, k2 fits the middle): without a prior,
+# on 32 synthetic views of a 48 x 32 cm board 3 m from three cameras, k2 ran from 0.05 to
+# -0.7 .. -3.7 and the cameras' relative poses came out 64-126 mm off (2-8 mm with the true
+# intrinsics held); with it k1 and k2 stay within 0.015 of the truth and the poses 6-22 mm
+# off, the focal lengths still recovered from 3 % off to 0.3 %. Well-seen directions are not
+# held: a 1 px residual weighs as much as one standard deviation, and a calibration has
+# thousands of corners.
+INTRINSICS_PRIOR_SD = {"f": 0.02, "c": 0.01, "k": 0.05, "p": 0.005}
+
 
 # ------------------------------------------------------------- pose helpers
 def _T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -227,6 +238,9 @@ def bundle_adjust(board: Board, cams: Mapping[str, CameraModel],
     obj, uv = np.concatenate(obj), np.concatenate(uv)
     M, C, F = len(ci), len(names), len(frames)
     n_int = 8 if refine_intrinsics else 0  # fx fy cx cy k1 k2 p1 p2 (k3 kept)
+    # a weak prior on those moves (one standard deviation costs as much as a 1 px residual):
+    # what the board views do not determine stays where the intrinsic calibration put it
+    prior_sd = np.array([INTRINSICS_PRIOR_SD[k] for k in ("f", "f", "c", "c", "k", "k", "p", "p")])
 
     def pose6(T):
         return np.r_[cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]]
@@ -262,9 +276,12 @@ def bundle_adjust(board: Board, cams: Mapping[str, CameraModel],
             m = fi >= 0
             Xw[m] = np.einsum("mij,mj->mi", Rf[fi[m]], obj[m]) + fp[fi[m], 3:]
         Xc = np.einsum("mij,mj->mi", Rc[ci], Xw) + cp[ci, 3:]
-        return (project_points(K[ci], D[ci], Xc) - uv).ravel()
+        r = (project_points(K[ci], D[ci], Xc) - uv).ravel()
+        if refine_intrinsics:
+            r = np.r_[r, (x[6 * C + 6 * F:].reshape(C, n_int) / prior_sd).ravel()]
+        return r
 
-    A = lil_matrix((2 * M, x0.size), dtype=np.int8)
+    A = lil_matrix((2 * M + C * n_int, x0.size), dtype=np.int8)
     rows = np.arange(M)
     for k in range(6):
         A[2 * rows, 6 * ci + k] = 1
@@ -276,13 +293,15 @@ def bundle_adjust(board: Board, cams: Mapping[str, CameraModel],
         for k in range(n_int):
             A[2 * rows, 6 * C + 6 * F + n_int * ci + k] = 1
             A[2 * rows + 1, 6 * C + 6 * F + n_int * ci + k] = 1
-    r0 = residual(x0).reshape(M, 2)
+        for j in range(C * n_int):  # each prior residual: its own parameter
+            A[2 * M + j, 6 * C + 6 * F + j] = 1
+    r0 = residual(x0)[: 2 * M].reshape(M, 2)
     A = A.tocsr()
     # Plain least squares converges in a few iterations; outlying corners
     # (> max(outlier_px, 4 RMS)) are then dropped and the problem solved again.
     keep = np.ones(M, dtype=bool)
     for _ in range(3):
-        rows2 = np.repeat(keep, 2)
+        rows2 = np.r_[np.repeat(keep, 2), np.ones(C * n_int, dtype=bool)]  # (+ the prior's rows)
 
         def fun(x, rows2=rows2):
             return residual(x)[rows2]
@@ -290,7 +309,7 @@ def bundle_adjust(board: Board, cams: Mapping[str, CameraModel],
         res = least_squares(fun, x0, jac_sparsity=A[rows2], method="trf", loss=loss, f_scale=f_scale_px,
                             x_scale="jac", max_nfev=max_nfev, ftol=1e-6, xtol=1e-8, tr_options={"atol": 1e-12, "btol": 1e-12, "maxiter": 5000})
         x0 = res.x
-        e = np.linalg.norm(residual(x0).reshape(M, 2), axis=1)
+        e = np.linalg.norm(residual(x0)[: 2 * M].reshape(M, 2), axis=1)
         rms = float(np.sqrt(np.mean(e[keep] ** 2)))
         new_keep = e < max(outlier_px, 4.0 * rms)
         if np.array_equal(new_keep, keep) or new_keep.sum() < 0.5 * M:
@@ -302,7 +321,7 @@ def bundle_adjust(board: Board, cams: Mapping[str, CameraModel],
     T_wb2.update({f: _T(rotvec_to_rotmat(fp[i, :3]), fp[i, 3:]) for i, f in enumerate(frames)})
     cams2 = {n: cams[n].with_intrinsics(K=K[i], dist=D[i] if cams[n].dist.size <= 5 else cams[n].dist)
              for i, n in enumerate(names)}
-    r1 = residual(res.x).reshape(M, 2)
+    r1 = residual(res.x)[: 2 * M].reshape(M, 2)
     return T_cw2, T_wb2, cams2, (ci[keep], r0[keep], r1[keep]), res
 
 

@@ -85,6 +85,24 @@ def test_bundle_adjustment_refines_intrinsics():
     assert err.mean() < 0.01 and err.max() < 0.02, err
 
 
+def test_refined_intrinsics_keep_what_the_views_do_not_determine():
+    """Board views in the middle of the image do not determine the distortion: started
+    from the true intrinsics, the refinement must not trade them for a lower residual (it had
+    run k2 from 0.05 to -0.7 .. -3.7 and moved the cameras 6-13 cm; INTRINSICS_PRIOR_SD)."""
+    cams = ring(3)
+    board = Board("charuco", (6, 4), 0.08)
+    dets = synthetic_views(cams, board, n_frames=32, seed=2)
+    intr = {n: CameraModel(n, c.K, c.dist, c.size_wh) for n, c in cams.items()}
+    fixed = calibrate_extrinsics(board, intr, dets)
+    free = calibrate_extrinsics(board, intr, dets, refine_intrinsics=True)
+    for c in free.cameras.values():
+        assert np.abs(c.dist[:2] - BASE.dist[:2]).max() < 0.02, c.dist
+        assert abs(c.K[0, 0] / BASE.K[0, 0] - 1) < 0.005 and np.abs(c.K[:2, 2] - BASE.K[:2, 2]).max() < 5.0
+    for (mm, deg), (mm0, _) in zip(relative_errors(cams, free.cameras).values(),
+                                   relative_errors(cams, fixed.cameras).values(), strict=True):
+        assert mm < max(3 * mm0, 15.0) and deg < 0.3, (mm, mm0, deg)
+
+
 def test_disconnected_camera_is_an_error():
     cams = ring(3)
     board = Board("charuco", (6, 4), 0.08)
