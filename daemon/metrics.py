@@ -158,6 +158,8 @@ COUNTERS: dict[str, tuple[str, list[str]]] = {
     "mocapd_camera_frames": ("frames delivered by each camera", ["camera"]),
     "mocapd_sets_fused": ("frame sets fused, by how many camera views they held", ["views"]),
     "mocapd_poses_published": ("poses handed to the sinks", []),
+    "mocapd_swaps": ("left/right label swaps of one view undone before triangulation", ["camera", "group"]),
+    "mocapd_jumps": ("3D keypoints held out of a frame: they jumped farther than a body part can move", []),
 }
 
 
@@ -173,6 +175,10 @@ def counter_values(s: dict) -> dict[str, dict[tuple, float]]:
     for n, v in s.get("set_views", {}).items():
         out["mocapd_sets_fused"][(str(n),)] = v
     out["mocapd_poses_published"][()] = s.get("published", 0)
+    for key, v in s.get("swaps", {}).items():  # "camera:group"
+        cam, _, group = key.rpartition(":")
+        out["mocapd_swaps"][(cam, group)] = v
+    out["mocapd_jumps"][()] = s.get("jumps", 0)
     return out
 
 

@@ -277,6 +277,21 @@ def test_counters_and_histograms_add_up_over_two_reloads():
     assert s[("mocapd_e2e_latency_seconds_count", ())] == 2
 
 
+def test_the_scrape_exports_swaps_per_camera_and_group_and_the_jumps():
+    """An operator sees which view swaps which limbs (``stats()["swaps"]``, keyed
+    "camera:group") and how many 3D keypoints the jump gate held out, carried over a reload."""
+    from mocapd.daemon.metrics import PipelineMetrics
+
+    m1 = PipelineMetrics(lambda: {"swaps": {"cam02:legs": 21, "cam02:arms": 24}, "jumps": 5})
+    m2 = PipelineMetrics(lambda: {"swaps": {"cam02:legs": 1, "rig:a:face": 2}, "jumps": 1})
+    m2.carry_over(m1)
+    s = _samples(m2.registry)
+    assert s[("mocapd_swaps_total", (("camera", "cam02"), ("group", "legs")))] == 22
+    assert s[("mocapd_swaps_total", (("camera", "cam02"), ("group", "arms")))] == 24
+    assert s[("mocapd_swaps_total", (("camera", "rig:a"), ("group", "face")))] == 2
+    assert s[("mocapd_jumps_total", ())] == 6
+
+
 def test_the_scrape_exports_each_camera_counter_under_its_own_name_and_the_state_none():
     from mocapd.daemon.metrics import PipelineMetrics
 
