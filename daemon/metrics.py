@@ -253,6 +253,11 @@ def scrape(url: str, timeout: float = 2.0) -> dict[str, list[tuple[dict, float]]
             text = r.read().decode("utf-8")
     except OSError as e:
         raise MocapError(f"cannot reach the daemon's metrics at {url}: {e}") from e
+    return parse_exposition(text)
+
+
+def parse_exposition(text: str) -> dict[str, list[tuple[dict, float]]]:
+    """Prometheus text exposition -> {sample name: [(labels, value), ...]}."""
     out: dict[str, list[tuple[dict, float]]] = collections.defaultdict(list)
     for fam in text_string_to_metric_families(text):
         for s in fam.samples:
@@ -308,6 +313,12 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     drops = {lb["where"]: v for lb, v in m.get("mocapd_drops_total", [])}
     if drops:
         lines.append("drops: " + ", ".join(f"{k} {int(v)}" for k, v in sorted(drops.items())))
+    swaps = {(lb["camera"], lb["group"]): v for lb, v in m.get("mocapd_swaps_total", []) if v}
+    if swaps:
+        lines.append("swaps undone: " + ", ".join(f"{c} {g} {int(v)}" for (c, g), v in sorted(swaps.items())))
+    jumps = sum(v for _, v in m.get("mocapd_jumps_total", []))
+    if jumps:
+        lines.append(f"jumps held out: {int(jumps)} keypoints")
     sinks: dict[str, dict[str, float]] = collections.defaultdict(dict)
     for lb, v in m.get("mocapd_sink_stat", []):
         sinks[lb["sink"]][lb["stat"]] = v

@@ -290,6 +290,18 @@ def test_the_scrape_exports_swaps_per_camera_and_group_and_the_jumps():
     assert s[("mocapd_swaps_total", (("camera", "cam02"), ("group", "arms")))] == 24
     assert s[("mocapd_swaps_total", (("camera", "rig:a"), ("group", "face")))] == 2
     assert s[("mocapd_jumps_total", ())] == 6
+    # and `mocapd status` says so (nothing when there were none)
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import format_status, parse_exposition
+
+    def table(reg):
+        return format_status(parse_exposition(generate_latest(reg).decode()))
+
+    out = table(m2.registry)
+    assert "swaps undone: cam02 arms 24, cam02 legs 22, rig:a face 2" in out and "jumps held out: 6 keypoints" in out
+    quiet = table(PipelineMetrics(lambda: {}).registry)
+    assert "swaps" not in quiet and "jumps" not in quiet
 
 
 def test_the_scrape_exports_each_camera_counter_under_its_own_name_and_the_state_none():
