@@ -147,6 +147,9 @@ class PersonKeypointDetector:
         g = roi_from_body(uv26, conf26, min_conf=0.3)
         if g is not None:
             cands.append(g)
+        # a NaN inference gives no region: kept, its NaN centre would put every later
+        # detection "too far" from the followed person (lost for reacquire_frames frames)
+        cands = [r for r in cands if np.isfinite([r.cx, r.cy, r.size, r.rotation]).all()]
         if not cands:
             return None
         # MediaPipe's rule (auxiliary landmarks) first; the body-geometry box floors it
