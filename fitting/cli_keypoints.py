@@ -5,7 +5,8 @@ Runs perception (and lifting) on a video file or an image folder and writes
 * ``kp2d`` (T, 26, 2) pixels of the original (distorted) image (NaN where missing: no person, or conf 0),
 * ``conf`` (T, 26) (0: missing, or not placed in 3D by the lifting), ``kp3d`` (T, 26, 3)
   camera-space metres (NaN where missing),
-* ``timestamps_ns`` (T,), ``found`` (T,) bool, ``presence`` (T,), ``rel_depth`` (T, 26),
+* ``timestamps_ns`` (T,), ``found`` (T,) bool (the detector saw at least one keypoint of a
+  person; the lifting may still have placed none), ``presence`` (T,), ``rel_depth`` (T, 26),
 * ``camera`` (name), ``K`` (3, 3), ``dist`` and ``size_wh`` of the camera model used,
   ``keypoint_names`` (the Halpe-26 order): ``mocapd fit`` takes the file as it is.
 
@@ -231,7 +232,7 @@ def main(args) -> int:
             rows["kp2d"].append(np.where(miss[:, None], np.nan, kp.uv_px))
             rows["conf"].append(conf)
             rows["kp3d"].append(np.where(miss[:, None], np.nan, k3.xyz_m))
-            rows["found"].append(True)
+            rows["found"].append(bool((kp.conf > 0).any()))  # (a region without one keypoint is no person)
             rows["presence"].append(kp.presence)
             rows["rel_depth"].append(np.where(miss, np.nan, kp.rel_depth))
         if args.overlay:

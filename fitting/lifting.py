@@ -167,7 +167,7 @@ def root_depth_from_image(
     h, w = depth_m.shape
     vals = []
     for k in (HIP, HALPE_INDEX["l_hip"], HALPE_INDEX["r_hip"]):
-        if conf[k] <= 0:
+        if not (conf[k] > 0 and np.isfinite(uv_px[k]).all()):
             continue
         u, v = (int(round(c)) for c in uv_px[k])
         if not (0 <= u < w and 0 <= v < h):

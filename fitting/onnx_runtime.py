@@ -163,6 +163,9 @@ def load_spec(path_or_name: str | Path) -> ModelSpec:
             )
         if kind == "heatmaps_2p5d":
             _need(o, "depth", f"{path} outputs[{i}] ({name})")
+        if "count" in o and not (type(o["count"]) is int and o["count"] >= len(kps)):
+            raise ModelError(f"{path} outputs[{i}] ({name}): count must be an integer >= the "
+                             f"{len(kps)} keypoints, got {o['count']!r}")
         outs.append(
             OutputSpec(name, kind, {k: v for k, v in o.items() if k not in ("name", "kind")})
         )
@@ -183,6 +186,10 @@ def load_spec(path_or_name: str | Path) -> ModelSpec:
         if len(names) not in (1, 2):
             raise ModelError(f"{path} [halpe] {hn}: give one name or two (midpoint)")
         halpe_map.append(tuple(kidx[n] for n in names))
+    for key in ("width", "height"):
+        v = _need(inp, key, w)
+        if not (isinstance(v, int) and not isinstance(v, bool) and v > 0):
+            raise ModelError(f"{w}: {key} must be a positive integer (pixels), got {v!r}")
     onnx_path = path.parent / m.get("file", path.with_suffix(".onnx").name)
     return ModelSpec(
         path=path,

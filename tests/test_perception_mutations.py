@@ -435,6 +435,24 @@ def test_a_bad_model_spec_is_refused_naming_the_file_and_the_key(tmp_path, field
         load_spec(p)
 
 
+@pytest.mark.parametrize("edit,match", [
+    (("width = 8", "width = 0"), r"\[input\]: width must be a positive integer \(pixels\), got 0"),
+    (("height = 8", "height = 8.5"), r"\[input\]: height must be a positive integer \(pixels\), got 8.5"),
+    (('kind = "regressed"', 'kind = "regressed"\ncount = 1'), r"outputs\[0\] \(y\): count must be an integer >= the 2 keypoints, got 1"),
+    (('kind = "regressed"', 'kind = "regressed"\ncount = "39"'), r"outputs\[0\] \(y\): count must be an integer"),
+])
+def test_a_spec_size_or_count_that_cannot_be_is_refused_at_load(tmp_path, edit, match):
+    """(They had passed the load and failed later with an IndexError or a reshape error.)"""
+    txt = _SPEC_OK.format(input_extra="", kind="regressed", output_extra="", halpe='nose = "a"')
+    assert edit[0] in txt
+    p = tmp_path / "bad.toml"
+    p.write_text(txt.replace(edit[0], edit[1], 1))
+    with pytest.raises(ModelError, match=r"bad\.toml.*" + match):
+        load_spec(p)
+    p.write_text(txt)
+    load_spec(p)
+
+
 @pytest.mark.parametrize("layout", ["NHWC", "NCHW"])
 def test_preprocess_feeds_rgb_in_the_spec_layout(tmp_path, layout):
     """colour = "RGB": the first channel is the frame's red; a crop that is not square in its
@@ -689,6 +707,21 @@ def test_a_depth_image_with_almost_nothing_at_the_hips_is_not_used():
     assert k3.xyz_m[19] == pytest.approx(Xc[19], abs=1e-9)
 
 
+def test_sensor_depth_skips_a_hip_without_a_position():
+    """A hip with confidence but a NaN pixel (a model output the sanitiser has not seen yet)
+    is not sampled; the other hips give the root depth (it had raised ValueError)."""
+    from mocapd.fitting.lifting import SURFACE_TO_ROOT_M, root_depth_from_image
+
+    cam, Xc, uv, conf = _body(9)
+    conf[[11, 12, 19]] = 0.9
+    uv = uv.copy()
+    uv[19] = np.nan
+    depth = np.full((1920, 1080), 3.5)
+    assert root_depth_from_image(depth, uv, conf) == pytest.approx(3.5 + SURFACE_TO_ROOT_M)
+    uv[[11, 12]] = np.nan
+    assert root_depth_from_image(depth, uv, conf) is None  # nothing left to sample
+
+
 # ------------------------------------------------------------------ mocapd keypoints
 class _ScriptedDetector:
     """Stands in for PersonKeypointDetector in `mocapd keypoints`: frame i gets script[i]."""
@@ -707,6 +740,8 @@ class _ScriptedDetector:
         if kind == "head":  # confident, but no reference bone: the lifting cannot place it
             conf = np.zeros(26)
             conf[[0, 1, 2, 19]] = 0.9
+        if kind == "empty":  # a region the model returned no confident keypoint for
+            conf = np.zeros(26)
         return Keypoints2p5D(frame.camera, frame.timestamp_ns, uv, np.linspace(-1, 1, 26), conf,
                              presence=0.8, seq=frame.seq)
 
@@ -729,14 +764,14 @@ def test_keypoints_verb_marks_what_it_could_not_place_as_missing(tmp_path, monke
     from mocapd.fitting import perception
 
     monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
-    monkeypatch.setattr(_ScriptedDetector, "script", ["body", "head", "none"])
+    monkeypatch.setattr(_ScriptedDetector, "script", ["body", "head", "none", "empty"])
     out = tmp_path / "k.npz"
-    assert main(["keypoints", str(_image_folder(tmp_path, 3)), "--out", str(out), "--hfov", "60"]) == 0
+    assert main(["keypoints", str(_image_folder(tmp_path, 4)), "--out", str(out), "--hfov", "60"]) == 0
     z = np.load(out)
-    assert z["found"].tolist() == [True, True, False]
-    assert z["presence"].tolist() == [0.8, 0.8, 0.0]
+    assert z["found"].tolist() == [True, True, False, False]
+    assert z["presence"].tolist() == [0.8, 0.8, 0.0, 0.8]
     assert (z["conf"][0] > 0).sum() == 14 and np.isfinite(z["kp3d"][0][z["conf"][0] > 0]).all()
-    for t in (1, 2):  # the head-only frame could not be placed; the last had nobody
+    for t in (1, 2, 3):  # the head-only frame could not be placed; then nobody, then no keypoint
         assert (z["conf"][t] == 0).all(), t
         assert np.isnan(z["kp2d"][t]).all() and np.isnan(z["kp3d"][t]).all() and np.isnan(z["rel_depth"][t]).all(), t
 
