@@ -441,6 +441,12 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
     drops = {k: v for k, v in run.stats.get("drops", {}).items() if v}
     if drops:
         rows.append(("drops", ", ".join(f"{k} {v}" for k, v in drops.items())))
+    swaps = {k: v for k, v in run.stats.get("swaps", {}).items() if v}
+    if swaps:  # "camera:group" -> sets in which that view's left and right were exchanged back
+        rows.append(("swaps undone", ", ".join(f"{k.rpartition(':')[0]} {k.rpartition(':')[2]} {v}"
+                                              for k, v in sorted(swaps.items()))))
+    if run.stats.get("jumps"):
+        rows.append(("jumps held out", f"{run.stats['jumps']} keypoint(s)"))
     for name, st in run.stats.get("sinks", {}).items():
         keys = [k for k in ("sent", "submitted", "drops", "errors", "clients") if k in st]
         rows.append((f"sink {name}", ", ".join(f"{k} {st[k]}" for k in keys) or "-"))

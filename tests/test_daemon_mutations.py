@@ -729,6 +729,18 @@ def test_a_recording_replays_fast_unless_asked_for_realtime(tmp_path, monkeypatc
             ("cam0", "mcap", "/cam0/image", realtime), ("cam1", "mcap", "/cam1/image", realtime)]
 
 
+def test_the_replay_summary_names_the_swaps_undone_and_the_jumps_held_out():
+    from mocapd.daemon.replay import ReplayRun, summary_rows
+
+    def rows(stats):
+        return dict(summary_rows(ReplayRun([_row(i + 1, 0) for i in range(3)], ["cam0", "cam1"], 3.0, stats, {})))
+
+    got = rows({"swaps": {"cam1:legs": 21, "cam1:arms": 4, "cam0:face": 0}, "jumps": 7})
+    assert got["swaps undone"] == "cam1 arms 4, cam1 legs 21" and got["jumps held out"] == "7 keypoint(s)"
+    quiet = rows({"swaps": {"cam0:face": 0}, "jumps": 0})
+    assert "swaps undone" not in quiet and "jumps held out" not in quiet
+
+
 def test_a_realtime_replay_below_0_9_of_the_recorded_speed_says_it_fell_behind():
     from mocapd.daemon.replay import ReplayRun, summary_rows
 
