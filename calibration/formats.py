@@ -288,8 +288,9 @@ ROTATION_TOL = 1e-3  # |R^T R - I| allowed in a file's rotation matrix (values p
 
 
 def _not_a_rotation(M: np.ndarray) -> str | None:
-    """Why a file's 3x3 matrix is no rotation (None when it is one, to ROTATION_TOL): not
-    finite, not orthonormal, or a mirror (determinant -1, which no camera pose is)."""
+    """Why a file's 3x3 matrix is no rotation: not orthonormal (to ROTATION_TOL) or a mirror
+    (determinant -1, which no camera pose is). None when it is one, and for non-finite
+    values, which the callers report themselves."""
     if not np.all(np.isfinite(M)):
         return None  # (the caller reports non-finite values itself)
     err = float(np.abs(M.T @ M - np.eye(3)).max())
@@ -301,12 +302,9 @@ def _not_a_rotation(M: np.ndarray) -> str | None:
 
 
 def _nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest a matrix :func:`_not_a_rotation` accepted (print rounding healed)."""
     U, _, Vt = np.linalg.svd(M)
-    R = U @ Vt
-    if np.linalg.det(R) < 0:
-        U[:, -1] *= -1
-        R = U @ Vt
-    return R
+    return U @ Vt
 
 
 def _toml_key(k: str) -> str:
