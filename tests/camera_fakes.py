@@ -457,31 +457,35 @@ def wait_until(pred, timeout=5.0, step=0.01):
 
 
 # --------------------------------------------------------------------------- files
+def write_video(path, frames, fps: float, fourcc: str = "MJPG"):
+    """Write BGR (or grey) uint8 ``frames`` (an iterable; the first sets the size) to ``path``;
+    skips the test when this OpenCV build cannot write that codec. -> path"""
+    import pytest
+
+    vw = None
+    for img in frames:
+        if img.ndim == 2:
+            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+        if vw is None:
+            vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (img.shape[1], img.shape[0]))
+            if not vw.isOpened():
+                pytest.skip(f"this OpenCV build cannot write {fourcc} video")
+        vw.write(img)
+    if vw is not None:
+        vw.release()
+    return path
+
+
 def noisy_video(path, n: int, fps: float = 30.0, seed: int = 3):
     """An MJPG AVI of ``n`` noisy 64x48 frames (each a few kB: a cut lands inside the frames);
     skips the test when this OpenCV build cannot write video."""
-    import pytest
-
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (64, 48))
-    if not vw.isOpened():
-        pytest.skip("this OpenCV build cannot write video")
     rng = np.random.default_rng(seed)
-    for _ in range(n):
-        vw.write(rng.integers(0, 255, (48, 64, 3), dtype=np.uint8))
-    vw.release()
-    return path
+    return write_video(path, (rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(n)), fps)
 
 
 def cut_mp4(path):
     """An mp4 of 30 frames cut in half: its index (moov, at the end) is lost, nothing decodes;
     skips the test when this OpenCV build cannot write mp4."""
-    import pytest
-
-    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
-    if not vw.isOpened():
-        pytest.skip("this OpenCV build cannot write mp4")
-    for i in range(30):
-        vw.write(np.full((48, 64, 3), 8 * i, np.uint8))
-    vw.release()
+    write_video(path, (np.full((48, 64, 3), 8 * i, np.uint8) for i in range(30)), 30.0, "mp4v")
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     return path

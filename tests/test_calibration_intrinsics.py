@@ -19,6 +19,7 @@ from mocapd.calibration.intrinsics import (
     detect_board,
     iter_images,
 )
+from tests.camera_fakes import write_video
 
 TRUE = CameraModel("true", [[700.0, 0, 395.0], [0, 703.0, 304.0], [0, 0, 1]], np.zeros(5), (800, 600))
 
@@ -73,13 +74,7 @@ def test_bad_view_is_rejected_and_png_written(tmp_path):
 
 def test_from_video_file(tmp_path):
     board = Board("checkerboard", (7, 5), 0.04)
-    path = tmp_path / "board.avi"
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, TRUE.size_wh)
-    if not w.isOpened():
-        pytest.skip("this OpenCV build cannot write video")
-    for im in rendered_views(board, 12, seed=3):
-        w.write(cv2.cvtColor(im, cv2.COLOR_GRAY2BGR))
-    w.release()
+    path = write_video(tmp_path / "board.avi", rendered_views(board, 12, seed=3), 10.0)
     res = calibrate_intrinsics([path], board, name="vid", progress=False, every_s=0.1)
     assert len(res.per_view) >= 8 and all("#" in s for s, _ in res.per_view)
     assert abs(res.camera.K[0, 0] / 700 - 1) < 0.01

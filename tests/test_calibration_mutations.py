@@ -33,6 +33,7 @@ from mocapd.calibration.intrinsics import (
     calibrate_from_detections,
 )
 from mocapd.daemon.errors import ConfigError
+from tests.camera_fakes import write_video
 
 sys.path.insert(0, str(Path(__file__).parent))
 from test_calibration import ring_rig  # noqa: E402
@@ -440,13 +441,7 @@ def test_views_of_different_sizes_are_refused():
 def test_video_sampling_every_s_and_frame_cap(tmp_path):
     from mocapd.calibration.intrinsics import iter_images
 
-    path = tmp_path / "v.avi"
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
-    if not w.isOpened():
-        pytest.skip("this OpenCV build cannot write video")
-    for i in range(40):
-        w.write(np.full((48, 64, 3), 6 * i, np.uint8))
-    w.release()
+    path = write_video(tmp_path / "v.avi", (np.full((48, 64, 3), 6 * i, np.uint8) for i in range(40)), 10.0)
     names = [n for n, _ in iter_images([path], every_s=0.5)]  # 10 fps: every 5th frame
     assert names == [f"{path}#{i}" for i in range(0, 40, 5)]
     names = [n for n, _ in iter_images([path], every_s=0.1, max_video_frames=4)]  # 40 frames, 4 at most
@@ -529,18 +524,12 @@ def test_extrinsics_refuse_unknown_cameras_and_unsupported_distortion():
 
 
 def test_video_frames_are_keyed_by_frame_number(tmp_path):
-    from test_calibration_intrinsics import TRUE, rendered_views
+    from test_calibration_intrinsics import rendered_views
 
     from mocapd.calibration.extrinsics import detect_views
 
     board = Board("charuco", (7, 5), 0.04)
-    path = tmp_path / "c0.avi"
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 2.0, TRUE.size_wh)
-    if not w.isOpened():
-        pytest.skip("this OpenCV build cannot write video")
-    for im in rendered_views(board, 4, seed=1):
-        w.write(cv2.cvtColor(im, cv2.COLOR_GRAY2BGR))
-    w.release()
+    path = write_video(tmp_path / "c0.avi", rendered_views(board, 4, seed=1), 2.0)
     dets = detect_views(board, {"c0": [path]}, progress=False, every_s=0.5)
     assert sorted(dets["c0"]) == [0, 1, 2, 3]
 

@@ -13,6 +13,7 @@ on how loaded the machine is.
 from __future__ import annotations
 
 import base64
+import contextlib
 import datetime
 import json
 import logging
@@ -753,9 +754,10 @@ def _jpeg_payload(img, t, seq, fmt="jpeg"):
             "data": base64.b64encode(buf.tobytes()).decode()}
 
 
-def _take_with_depth(path, n, depth_shape=(32, 32), bad_depth=()):
-    """/A/image 32x32 JPEG and /A/depth 16-bit PNG (mm) at the same times, written by the mcap
-    library as the recorder lays them out (each depth message right after its image)."""
+@contextlib.contextmanager
+def _image_take(path, topics, start_ns: int):
+    """An MCAP take as the recorder writes it (zstd chunks, the CompressedImage schema, the
+    ``mocapd`` start metadata): yields (writer, {topic: channel id}); finished on exit."""
     from mcap.writer import CompressionType, Writer
 
     from mocapd.drivers.recording import SCHEMAS
@@ -765,9 +767,17 @@ def _take_with_depth(path, n, depth_shape=(32, 32), bad_depth=()):
         w.start(profile="", library="test")
         sid = w.register_schema("foxglove.CompressedImage", "jsonschema",
                                 json.dumps(SCHEMAS["foxglove.CompressedImage"]).encode())
-        img_ch = w.register_channel("/A/image", "json", sid)
-        dep_ch = w.register_channel("/A/depth", "json", sid)
-        w.add_metadata("mocapd", {"start_monotonic_ns": "0"})
+        ch = {t: w.register_channel(t, "json", sid) for t in topics}
+        w.add_metadata("mocapd", {"start_monotonic_ns": str(start_ns)})
+        yield w, ch
+        w.finish()
+
+
+def _take_with_depth(path, n, depth_shape=(32, 32), bad_depth=()):
+    """/A/image 32x32 JPEG and /A/depth 16-bit PNG (mm) at the same times, written by the mcap
+    library as the recorder lays them out (each depth message right after its image)."""
+    with _image_take(path, ("/A/image", "/A/depth"), 0) as (w, ch):
+        img_ch, dep_ch = ch["/A/image"], ch["/A/depth"]
         for i in range(n):
             t = i * 33_333_333
             w.add_message(img_ch, log_time=t, publish_time=t,
@@ -777,7 +787,6 @@ def _take_with_depth(path, n, depth_shape=(32, 32), bad_depth=()):
             if i in bad_depth:
                 p["data"] = base64.b64encode(b"not a png").decode()
             w.add_message(dep_ch, log_time=t, publish_time=t, data=json.dumps(p).encode())
-        w.finish()
 
 
 def test_replayed_frames_carry_their_recorded_depth_in_metres(tmp_path):
@@ -862,24 +871,13 @@ def _two_camera_take(path):
     """Cameras A and B of one take, written as a recorder does when B's frames reach it later
     than A's: A's frame at 1.000 s is the first message (the stored start), B's frame of 0.990 s
     comes after it in the file."""
-    from mcap.writer import CompressionType, Writer
-
-    from mocapd.drivers.recording import SCHEMAS
-
-    with open(path, "wb") as fh:
-        w = Writer(fh, compression=CompressionType.ZSTD)
-        w.start(profile="", library="test")
-        sid = w.register_schema("foxglove.CompressedImage", "jsonschema",
-                                json.dumps(SCHEMAS["foxglove.CompressedImage"]).encode())
-        ch = {c: w.register_channel(f"/{c}/image", "json", sid) for c in "AB"}
-        w.add_metadata("mocapd", {"start_monotonic_ns": str(10**9)})
+    with _image_take(path, ("/A/image", "/B/image"), 10**9) as (w, ch):
         for i in range(4):
             for c, t0 in (("A", 1_000_000_000), ("B", 990_000_000)):
                 t = t0 + i * 33_333_333
                 p = _jpeg_payload(np.full((16, 16, 3), 40 * i, np.uint8), t, i)
                 p["frame_id"] = c
-                w.add_message(ch[c], log_time=t, publish_time=t, data=json.dumps(p).encode())
-        w.finish()
+                w.add_message(ch[f"/{c}/image"], log_time=t, publish_time=t, data=json.dumps(p).encode())
 
 
 def test_the_cameras_of_a_recording_replay_with_their_recorded_offset(tmp_path):
@@ -924,22 +922,11 @@ def test_after_a_damaged_first_chunk_the_frames_keep_their_schema_and_are_read(t
 
 
 def _wall_clock_start_take(path, n, t0_ns, start_ns):
-    from mcap.writer import CompressionType, Writer
-
-    from mocapd.drivers.recording import SCHEMAS
-
-    with open(path, "wb") as fh:
-        w = Writer(fh, compression=CompressionType.ZSTD)
-        w.start(profile="", library="test")
-        sid = w.register_schema("foxglove.CompressedImage", "jsonschema",
-                                json.dumps(SCHEMAS["foxglove.CompressedImage"]).encode())
-        ch = w.register_channel("/A/image", "json", sid)
-        w.add_metadata("mocapd", {"start_monotonic_ns": str(start_ns)})
+    with _image_take(path, ("/A/image",), start_ns) as (w, ch):
         for i in range(n):
             t = t0_ns + i * 33_333_333
-            w.add_message(ch, log_time=t, publish_time=t,
+            w.add_message(ch["/A/image"], log_time=t, publish_time=t,
                           data=json.dumps(_jpeg_payload(np.full((16, 16, 3), 40 * i, np.uint8), t, i)).encode())
-        w.finish()
 
 
 def test_a_looped_recording_with_a_wall_clock_start_keeps_playing_from_its_first_frame(tmp_path):
