@@ -492,40 +492,44 @@ def _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, pr
     f_px = _focal_px(cams)
     thr = _thresholds(cams, max_error_px)[:, None]
     Xp = np.asarray(prior, dtype=np.float64)
-    for gi, g in enumerate(groups):
-        idx = np.array([a for a, _ in g] + [b for _, b in g])
-        n = len(g)
-        partner = np.r_[n : 2 * n, 0:n]
-        xn = undistort_views(cams, uv[:, idx])
-        w = np.where(np.isfinite(xn).all(-1) & (conf[:, idx] > min_conf), conf[:, idx], 0.0)
-        both = (w > 0).all(0)
-        sel = np.flatnonzero(both & both[partner])
-        if sel.size < 2:
+    # every group's points at once (one undistortion, one DLT as they are and one exchanged):
+    # position k holds point idx[k], its partner at partner[k], its group's positions in span
+    idx, partner, span = [], [], []
+    for g in groups:
+        o, n = len(idx), len(g)
+        idx += [a for a, _ in g] + [b for _, b in g]
+        partner += list(range(o + n, o + 2 * n)) + list(range(o, o + n))
+        span.append(slice(o, o + 2 * n))
+    idx, partner = np.array(idx), np.array(partner)
+    xn = undistort_views(cams, uv[:, idx])
+    w = np.where(np.isfinite(xn).all(-1) & (conf[:, idx] > min_conf), conf[:, idx], 0.0)
+    both = (w > 0).all(0)
+    pair_seen = both & both[partner]
+    x_ex, w_ex = xn.copy(), w.copy()
+    x_ex[1], w_ex[1] = xn[1, partner], w[1, partner]
+    X_as = _dlt(Rt, xn, w)
+    X_ex = _dlt(Rt, x_ex, w_ex)  # named as view 0 names them
+    fin = pair_seen & np.isfinite(X_as).all(-1) & np.isfinite(X_ex).all(-1)
+    e_as, z_as = _residuals_px(Rt, f_px, np.where(fin[:, None], X_as, 0.0), xn)
+    e_ex, z_ex = _residuals_px(Rt, f_px, np.where(fin[:, None], X_ex, 0.0), x_ex)
+    s_as_k = np.where(z_as > 0, e_as / thr, np.inf).mean(0)  # per position, over both views
+    s_ex_k = np.where(z_ex > 0, e_ex / thr, np.inf).mean(0)
+    P = Xp[idx]
+    known = fin & fin[partner] & np.isfinite(P).all(-1) & np.isfinite(P[partner]).all(-1)
+    dist_as = np.linalg.norm(np.nan_to_num(X_as) - np.nan_to_num(P), axis=-1)
+    dist_v0 = np.linalg.norm(np.nan_to_num(X_ex) - np.nan_to_num(P), axis=-1)  # view 0 names them right
+    dist_v1 = np.linalg.norm(np.nan_to_num(X_ex[partner]) - np.nan_to_num(P), axis=-1)  # view 1 does
+    for gi, (g, sl) in enumerate(zip(groups, span, strict=True)):
+        if pair_seen[sl].sum() < 2 or fin[sl].sum() < 2:
             continue
-        pos = np.full(2 * n, -1)
-        pos[sel] = np.arange(sel.size)
-        part = pos[partner[sel]]  # each selected point's partner, in sel's order
-        xs, ws = xn[:, sel], w[:, sel]
-        x_ex, w_ex = xs.copy(), ws.copy()
-        x_ex[1], w_ex[1] = xs[1, part], ws[1, part]
-        X_as = _dlt(Rt, xs, ws)
-        X_ex = _dlt(Rt, x_ex, w_ex)  # named as view 0 names them
-        fin = np.isfinite(X_as).all(-1) & np.isfinite(X_ex).all(-1)
-        if fin.sum() < 2:
-            continue
-        e_as, z_as = _residuals_px(Rt, f_px, np.where(fin[:, None], X_as, 0.0), xs)
-        e_ex, z_ex = _residuals_px(Rt, f_px, np.where(fin[:, None], X_ex, 0.0), x_ex)
-        s_as = float(np.where(z_as > 0, e_as / thr, np.inf)[:, fin].mean())
-        s_ex = float(np.where(z_ex > 0, e_ex / thr, np.inf)[:, fin].mean())
+        f = fin[sl]
+        s_as, s_ex = float(s_as_k[sl][f].mean()), float(s_ex_k[sl][f].mean())
         if not s_ex < s_as:
             continue
-        P = Xp[idx[sel]]
-        known = fin & fin[part] & np.isfinite(P).all(-1) & np.isfinite(P[part]).all(-1)
-        if known.sum() < 2:
+        kn = known[sl]
+        if kn.sum() < 2:
             continue
-        d_as = float(np.linalg.norm(X_as[known] - P[known], axis=-1).mean())
-        d_v0 = float(np.linalg.norm(X_ex[known] - P[known], axis=-1).mean())  # view 0 names them right
-        d_v1 = float(np.linalg.norm(X_ex[part][known] - P[known], axis=-1).mean())  # view 1 does
+        d_as, d_v0, d_v1 = (float(d[sl][kn].mean()) for d in (dist_as, dist_v0, dist_v1))
         if not ((s_as > 1.0 and s_ex < ratio * s_as) or min(d_v0, d_v1) < ratio * d_as):
             continue
         v = 1 if d_v0 <= d_v1 else 0

@@ -441,10 +441,10 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
     drops = {k: v for k, v in run.stats.get("drops", {}).items() if v}
     if drops:
         rows.append(("drops", ", ".join(f"{k} {v}" for k, v in drops.items())))
-    swaps = {k: v for k, v in run.stats.get("swaps", {}).items() if v}
-    if swaps:  # "camera:group" -> sets in which that view's left and right were exchanged back
-        rows.append(("swaps undone", ", ".join(f"{k.rpartition(':')[0]} {k.rpartition(':')[2]} {v}"
-                                              for k, v in sorted(swaps.items()))))
+    # "camera:group" -> sets in which that view's left and right were exchanged back
+    swaps = sorted((*k.rpartition(":")[::2], v) for k, v in run.stats.get("swaps", {}).items() if v)
+    if swaps:
+        rows.append(("swaps undone", ", ".join(f"{cam} {group} {v}" for cam, group, v in swaps)))
     if run.stats.get("jumps"):
         rows.append(("jumps held out", f"{run.stats['jumps']} keypoint(s)"))
     for name, st in run.stats.get("sinks", {}).items():
