@@ -39,7 +39,7 @@ class CameraConfig(Section):
 
     name: str = Field(description="unique camera name; matches the calibration's camera name")
     kind: CameraKind = Field(description="driver: v4l2, oak, video, images, mcap, synthetic, fake")
-    device: str | int | None = Field(None, description="v4l2: index or /dev/v4l/by-id path; oak: MXID or IP")
+    device: str | int | None = Field(None, description="v4l2: index or /dev/v4l/by-id path; oak: MXID, IP (PoE) or USB port name as depthai lists it (e.g. 1.3)")
     path: str | None = Field(None, description='video file, image folder or MCAP file; synthetic: body model ("open", "toy" or a file; default open)')
     topic: str | None = Field(None, description="mcap: image topic to replay (default /<name>/image)")
     width: int = Field(1280, gt=0, description="requested width, pixels")

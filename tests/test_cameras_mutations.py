@@ -373,6 +373,26 @@ def test_oak_by_ip_opens_a_poe_device_that_discovery_does_not_list(oak_world, mo
         assert cam.read(1.0) is not None
 
 
+def test_oak_by_usb_port_name_is_found_by_discovery_not_taken_for_an_ip(oak_world, monkeypatch):
+    """depthai names a USB OAK by its port path ("1.3"): dotted, but no address. It is looked up
+    in the discovery list by name and opened by its DeviceInfo; ``Device("1.3")`` is not tried."""
+    dai = oak_world.dai
+    other = dai.DeviceInfo("1.1", "18443010D1AE7A1200")
+    mine = dai.DeviceInfo("1.3", oak_world.mxid)
+    monkeypatch.setattr(dai.Device, "getAllAvailableDevices", staticmethod(lambda: [other, mine]))
+    opened = []
+    real_init = dai.Device.__init__
+
+    def init(self, *args):
+        opened.append(args)
+        real_init(self, *args)
+
+    monkeypatch.setattr(dai.Device, "__init__", init)
+    with open_camera(oak_cfg(device="1.3")) as cam:
+        assert cam.read(1.0) is not None
+    assert opened and opened[0] and opened[0][0] is mine, opened
+
+
 def test_an_oak_that_is_listed_but_busy_is_not_available_and_retried(oak_world, monkeypatch):
     """depthai raises RuntimeError from ``Device(...)`` for a device another process holds
     (X_LINK_DEVICE_ALREADY_IN_USE): that is DeviceNotAvailable, retried until open_timeout_s,

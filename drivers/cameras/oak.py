@@ -31,6 +31,7 @@ fake ``depthai`` module with the v3 shape in ``sys.modules``). The pipeline:
 from __future__ import annotations
 
 import datetime
+import ipaddress
 import logging
 import time
 from collections import deque
@@ -58,8 +59,19 @@ def timedelta_to_ns(td: datetime.timedelta) -> int:
     return ((td.days * 86400 + td.seconds) * 1_000_000 + td.microseconds) * 1000
 
 
+def _is_ip(name: str) -> bool:
+    """An IP address, not a USB port name: depthai names a USB device by its port path
+    ("1.3", "1.1.2"), which has dots too but is no address."""
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
+
+
 class OakCamera(CameraSource):
-    """An OAK device: ``device`` is its MXID / IP (default: the first one found)."""
+    """An OAK device: ``device`` is its MXID, its IP (PoE) or the USB port name depthai lists
+    (``1.3``; default: the first one found)."""
 
     kind = "oak"
 
@@ -83,7 +95,7 @@ class OakCamera(CameraSource):
         c = self.cfg
         want = None if c.device in (None, "") else str(c.device)
         try:
-            if want is not None and "." in want:       # a PoE device by IP: no discovery list
+            if want is not None and _is_ip(want):      # a PoE device by IP: no discovery list
                 self._device = dai.Device(want)
             else:
                 # discovery is quick; dai.Device() itself would search for ~10 s, past open_timeout_s
