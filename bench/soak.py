@@ -42,20 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
+from mocapd.configs import CONFIG_DIR
+
+EXAMPLES = CONFIG_DIR / "examples"  # the DBC output drives the shipped example's pan_tilt_head.dbc
+
 WS_PORT, PREVIEW_PORT, METRICS_PORT, VMC_PORT = 18479, 18478, 19478, 39541
-
-DBC = '''VERSION ""
-
-NS_ :
-
-BS_:
-
-BU_: Host Joint
-
-BO_ 291 JointCmd: 8 Host
- SG_ S0 : 0|16@1- (0.01,0) [-180|180] "deg" Joint
- SG_ Mode : 32|8@1+ (1,0) [0|3] "" Joint
-'''
 
 
 def _channel(joint: str, index: int, unit: str, neutral: float, lo: float, hi: float, extra: str = "") -> str:
@@ -66,7 +57,6 @@ def _channel(joint: str, index: int, unit: str, neutral: float, lo: float, hi: f
 
 def write_config(d: Path, video: Path, tag: str) -> Path:
     """The soak's config in ``d`` (ports fixed above; CAN channels named after ``tag``)."""
-    (d / "joint.dbc").write_text(DBC)
     servo = lambda j, i: _channel(j, i, "us", 1500.0, 1000.0, 2000.0)  # noqa: E731
     parts = [f'''[[cameras]]
 name = "cam01"
@@ -134,10 +124,10 @@ port = "{tag}-cubemars"
 kind = "dbc"
 interface = "virtual"
 port = "{tag}-dbc"
-dbc = "joint.dbc"
-message = "JointCmd"
-static_signals = {{ Mode = 2.0 }}
-''', _channel("l_knee", 0, "deg", 0.0, -90.0, 90.0, 'signal = "S0"\n')]
+dbc = "{EXAMPLES / 'pan_tilt_head.dbc'}"
+message = "HeadCmd"
+static_signals = {{ Enable = 1.0 }}
+''', _channel("l_knee", 0, "deg", 0.0, -90.0, 90.0, 'signal = "Pan"\n')]
     p = d / "soak.toml"
     p.write_text("".join(parts))
     return p

@@ -80,3 +80,43 @@ def test_hardware_examples_tick_on_fake_links(name):
     finally:
         for b in buses:
             b.shutdown()
+
+
+def test_can_dbc_head_example_sends_its_angles_in_the_shipped_dbc():
+    """The DBC example, end to end on python-can's virtual bus: the head turned 30 degrees to the
+    person's left and nodded 20 degrees down comes out of HeadCmd, decoded with the shipped DBC
+    file, as Pan +30 and Tilt +20 degrees (its comments' signs), Enable 1 from static_signals."""
+    import can
+    import cantools
+
+    cfg = load_config(EX / "can_dbc_head.toml")
+    (s,) = build_sinks(fake_links(cfg.outputs, "dbchead"), cfg.resolve_path("."))
+    db = cantools.database.load_file(str(EX / "pan_tilt_head.dbc"))
+    msg = db.get_message_by_name("HeadCmd")
+    bus = can.Bus(s.cfg.port, interface="virtual")
+    try:
+        # head: yaw 30 deg (about +y, to the person's left) after a 20 deg nod (about +x, chin down)
+        from mocapd.fitting.rotations import rotmat_to_rotvec, rotvec_to_rotmat
+
+        R = rotvec_to_rotmat(np.array([0.0, np.radians(30), 0.0])) @ rotvec_to_rotmat(
+            np.array([np.radians(20), 0.0, 0.0]))
+        pose = aa_with(head=rotmat_to_rotvec(R))
+        assert cmd(s, pose, "pan") == pytest.approx(30, abs=1e-6)
+        assert cmd(s, pose, "tilt") == pytest.approx(20, abs=1e-6)
+        t = 0.0
+        for _ in range(100):  # past ramp_s and the slew limits
+            s.submit(make_pose(pose))
+            s._tick(t)
+            t += 0.02
+        st = s.stats()
+        assert st["connected"] and st["errors"] == 0, st
+        frames = []
+        while (m := bus.recv(0.05)) is not None:
+            frames.append(m)
+        assert frames and all(m.arbitration_id == msg.frame_id for m in frames)
+        last = msg.decode(frames[-1].data)
+        assert last["Pan"] == pytest.approx(30, abs=0.01) and last["Tilt"] == pytest.approx(20, abs=0.01)
+        assert last["Enable"] == 1
+        s._shutdown(0.1)
+    finally:
+        bus.shutdown()
