@@ -344,9 +344,9 @@ def oak_cfg(**kw):
     return CameraConfig(**base)
 
 
-def test_oak_opens_the_device_named_by_its_mxid_among_several(oak_world, monkeypatch):
-    """depthai: ``Device(deviceInfo)`` opens that device, ``Device()`` whichever comes first. With
-    two OAKs attached the configured MXID picks the right one."""
+def _open_among_two(oak_world, monkeypatch, device):
+    """Open ``device`` with two OAKs listed ("1.1" another, "1.3" the world's own): the first
+    ``Device(...)`` call's arguments, and the world's DeviceInfo."""
     dai = oak_world.dai
     other = dai.DeviceInfo("1.1", "18443010D1AE7A1200")
     mine = dai.DeviceInfo("1.3", oak_world.mxid)
@@ -359,8 +359,22 @@ def test_oak_opens_the_device_named_by_its_mxid_among_several(oak_world, monkeyp
         real_init(self, *args)
 
     monkeypatch.setattr(dai.Device, "__init__", init)
-    with open_camera(oak_cfg(device=oak_world.mxid)) as cam:
+    with open_camera(oak_cfg(device=device)) as cam:
         assert cam.read(1.0) is not None
+    return opened, mine
+
+
+def test_oak_opens_the_device_named_by_its_mxid_among_several(oak_world, monkeypatch):
+    """depthai: ``Device(deviceInfo)`` opens that device, ``Device()`` whichever comes first. With
+    two OAKs attached the configured MXID picks the right one."""
+    opened, mine = _open_among_two(oak_world, monkeypatch, oak_world.mxid)
+    assert opened and opened[0] and opened[0][0] is mine, opened
+
+
+def test_oak_by_usb_port_name_is_found_by_discovery_not_taken_for_an_ip(oak_world, monkeypatch):
+    """depthai names a USB OAK by its port path ("1.3"): dotted, but no address. It is looked up
+    in the discovery list by name and opened by its DeviceInfo; ``Device("1.3")`` is not tried."""
+    opened, mine = _open_among_two(oak_world, monkeypatch, "1.3")
     assert opened and opened[0] and opened[0][0] is mine, opened
 
 
@@ -371,26 +385,6 @@ def test_oak_by_ip_opens_a_poe_device_that_discovery_does_not_list(oak_world, mo
     monkeypatch.setattr(oak_world.dai.Device, "getAllAvailableDevices", staticmethod(lambda: []))
     with open_camera(oak_cfg(device="192.168.1.44")) as cam:
         assert cam.read(1.0) is not None
-
-
-def test_oak_by_usb_port_name_is_found_by_discovery_not_taken_for_an_ip(oak_world, monkeypatch):
-    """depthai names a USB OAK by its port path ("1.3"): dotted, but no address. It is looked up
-    in the discovery list by name and opened by its DeviceInfo; ``Device("1.3")`` is not tried."""
-    dai = oak_world.dai
-    other = dai.DeviceInfo("1.1", "18443010D1AE7A1200")
-    mine = dai.DeviceInfo("1.3", oak_world.mxid)
-    monkeypatch.setattr(dai.Device, "getAllAvailableDevices", staticmethod(lambda: [other, mine]))
-    opened = []
-    real_init = dai.Device.__init__
-
-    def init(self, *args):
-        opened.append(args)
-        real_init(self, *args)
-
-    monkeypatch.setattr(dai.Device, "__init__", init)
-    with open_camera(oak_cfg(device="1.3")) as cam:
-        assert cam.read(1.0) is not None
-    assert opened and opened[0] and opened[0][0] is mine, opened
 
 
 def test_an_oak_that_is_listed_but_busy_is_not_available_and_retried(oak_world, monkeypatch):
