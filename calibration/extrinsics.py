@@ -160,13 +160,19 @@ def detect_views(board: Board, sources: Mapping[str, Sequence[str | Path]], prog
 def _pnp(board: Board, cam: CameraModel, det: BoardDetection) -> tuple[np.ndarray, float]:
     obj = board.object_points()[det.ids]
     flags = cv2.SOLVEPNP_IPPE if len(obj) >= 4 else cv2.SOLVEPNP_ITERATIVE
-    ok, rv, tv = cv2.solvePnP(obj, det.uv, cam.K, cam.dist, flags=flags)
+    # OpenCV's PnP reads no skew (K[0, 1]): solved on the corners with the skew taken out
+    K0, skew = cam._skew_free()
+    uv0 = det.uv.astype(np.float64, copy=True)
+    if skew:
+        uv0[:, 0] -= skew * (uv0[:, 1] - cam.K[1, 2]) / cam.K[1, 1]
+    ok, rv, tv = cv2.solvePnP(obj, uv0, K0, cam.dist, flags=flags)
     if not ok:
         raise CalibrationError(f"solvePnP failed for {det.source}")
-    rv, tv = cv2.solvePnPRefineLM(obj, det.uv, cam.K, cam.dist, rv, tv)
-    proj, _ = cv2.projectPoints(obj, rv, tv, cam.K, cam.dist)
-    err = float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - det.uv) ** 2, axis=1))))
-    return _T(cv2.Rodrigues(rv)[0], tv), err
+    rv, tv = cv2.solvePnPRefineLM(obj, uv0, K0, cam.dist, rv, tv)
+    T = _T(cv2.Rodrigues(rv)[0], tv)
+    proj = cam.project_cam(obj @ T[:3, :3].T + T[:3, 3])
+    err = float(np.sqrt(np.mean(np.sum((proj - det.uv) ** 2, axis=1))))
+    return T, err
 
 
 def initial_poses(board: Board, cams: Mapping[str, CameraModel],

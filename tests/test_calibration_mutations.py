@@ -493,6 +493,26 @@ def test_initial_poses_chain_exactly_from_the_most_seen_frame():
         assert mm < 1e-3 and deg < 1e-4, (n, mm, deg)
 
 
+def test_initial_poses_read_the_skew_opencvs_pnp_does_not():
+    """A camera matrix with skew (a Qualisys import can carry one): solvePnP reads fx, fy, cx, cy
+    only, so the corners are solved with the skew taken out; the chained poses stay exact and
+    each PnP's error is the reprojection through the skewed model (0 on exact corners)."""
+    from mocapd.calibration.extrinsics import _pnp, initial_poses
+
+    K = BASE.K.copy()
+    K[0, 1] = 12.0
+    cams = {n: CameraModel(n, K, c.dist, c.size_wh, c.R, c.t) for n, c in ring().items()}
+    board = Board("charuco", (6, 4), 0.08)
+    dets = synthetic_views(cams, board, noise_px=0.0)
+    T_cw, _, _ = initial_poses(board, _intr(cams), dets)
+    est = {n: CameraModel(n, K, BASE.dist, BASE.size_wh, T[:3, :3], T[:3, 3]) for n, T in T_cw.items()}
+    for n, (mm, deg) in relative_errors(cams, est).items():
+        assert mm < 1e-3 and deg < 1e-4, (n, mm, deg)
+    c0 = next(iter(cams))
+    _, err = _pnp(board, cams[c0], next(iter(dets[c0].values())))
+    assert err < 1e-6
+
+
 def test_per_camera_rms_and_views_are_each_cameras_own():
     from mocapd.calibration.extrinsics import calibrate_extrinsics
 
