@@ -320,6 +320,7 @@ class PosePrior:
         self.axis = TWIST_AXIS[self.joints]
         lo = LIMIT_LO if lo is None else np.asarray(lo)
         hi = LIMIT_HI if hi is None else np.asarray(hi)
+        self._limits = (lo, hi)  # model-axis tables (24, 3), as given: violation() uses them
         perm = _perm(self.axis)
         self.lo = np.take_along_axis(lo[self.joints], perm, 1)  # (n, 3) in (twist, s1, s2)
         self.hi = np.take_along_axis(hi[self.joints], perm, 1)
@@ -527,7 +528,8 @@ class PosePrior:
     def violation(self, theta) -> np.ndarray:
         """(24,) limit violation per joint (0 = within limits), radians-ish."""
         th = np.asarray(theta, dtype=np.float64).reshape(N_JOINTS, 3)
-        r, _ = PosePrior(w_limit=1.0, w_rest=0.0).residuals(th)
+        lo, hi = self._limits
+        r, _ = PosePrior(w_limit=1.0, w_rest=0.0, lo=lo, hi=hi).residuals(th)
         out = np.zeros(N_JOINTS)
         rr = r.reshape(-1, 5)
         out[self.joints] = np.sqrt(rr[:, 0] ** 2 + rr[:, 1] ** 2)
