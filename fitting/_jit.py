@@ -2,17 +2,27 @@
 
 ``njit`` = ``numba.njit(cache=True, fastmath=False, nogil=True)`` (the kernels touch no
 Python object, so the daemon's other stage threads run while a fit computes): compiled
-code is cached on disk, in
-``__pycache__`` beside the module when that is writable, else (a read-only install) in
-``<mocapd cache dir>/numba`` (``mocapd.daemon.datasets.cache_dir()``); a user's
-``NUMBA_CACHE_DIR`` wins. Without any writable place the kernels are compiled in memory
-(no warning). First calls compile (or load from the cache): the owners warm their kernels
-when they are built (:meth:`Refiner.__init__`), never on a live frame.
+code is cached on disk, in ``numba-<key>`` under ``__pycache__`` beside the modules when
+that is writable, else (a read-only install) under ``<mocapd cache dir>/numba``
+(``mocapd.daemon.datasets.cache_dir()``); under a user's ``NUMBA_CACHE_DIR`` when one is
+set. Without any writable place the kernels are compiled in memory (no warning). First
+calls compile (or load from the cache): the owners warm their kernels when they are built
+(:meth:`Refiner.__init__`), never on a live frame.
+
+``<key>`` is a hash of every fitting module that holds kernels (:data:`KERNEL_MODULES`).
+numba invalidates a cached kernel only when its own source file changes, while the kernels
+of ``_fused.py`` compile in those of ``kinematics.py``, ``prior.py`` and ``kama.py``: an
+update (a ``git pull``, an edit) that changed only ``prior.py`` would have kept running the
+old prior's compiled code. A new key is a new folder, so such code is never loaded. Other
+keys' folders are removed (:func:`_prune`): at once in this source tree's ``__pycache__``,
+after a week unused in a folder other installs may share.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
+import shutil
 import types
 import warnings
 from pathlib import Path
@@ -24,21 +34,79 @@ from numba.core.errors import NumbaWarning
 __all__ = ["njit", "carray", "python_twin", "cache_location"]
 
 
-def _cache_dir_setup() -> None:
-    if os.environ.get("NUMBA_CACHE_DIR") or numba.config.CACHE_DIR:
-        return
-    here = Path(__file__).resolve().parent
-    pyc = here / "__pycache__"
-    if os.access(pyc if pyc.is_dir() else here, os.W_OK):
-        return
-    try:
-        from mocapd.daemon.datasets import cache_dir
+#: the fitting modules whose compiled kernels call one another (``_fused`` compiles in the
+#: others' kernels): their sources together key the cache folder
+KERNEL_MODULES = ("_jit", "_fused", "kama", "kinematics", "prior", "refine")
+_KEY_PREFIX = "numba-"
 
-        d = cache_dir() / "numba"
+
+def kernels_key(folder: Path | None = None) -> str:
+    """A hash of the kernel modules' sources in ``folder`` (default: this package's)."""
+    folder = Path(__file__).resolve().parent if folder is None else folder
+    h = hashlib.sha256()
+    for name in KERNEL_MODULES:
+        h.update(name.encode() + b"\0")
+        try:
+            h.update((folder / f"{name}.py").read_bytes())
+        except OSError:
+            h.update(b"(missing)")
+    return h.hexdigest()[:16]
+
+
+#: in a cache folder that other installs may share (``NUMBA_CACHE_DIR``, the mocapd cache
+#: dir) another key's folder is removed only once it has not been written for this long
+SHARED_KEEP_S = 7 * 86400.0
+
+
+def _cache_dir_setup() -> None:
+    here = Path(__file__).resolve().parent
+    set_dir = numba.config.CACHE_DIR  # NUMBA_CACHE_DIR, as numba read it
+    if set_dir and Path(set_dir).name.startswith(_KEY_PREFIX):
+        return  # already keyed (this module imported again)
+    own = not set_dir
+    if set_dir:
+        base = Path(set_dir).expanduser()
+    else:
+        base = here / "__pycache__"
+        if not os.access(base if base.is_dir() else here, os.W_OK):
+            own = False
+            try:
+                from mocapd.daemon.datasets import cache_dir
+
+                base = cache_dir() / "numba"
+            except OSError:
+                return
+    d = base / f"{_KEY_PREFIX}{kernels_key(here)}"
+    try:
         d.mkdir(parents=True, exist_ok=True)
     except OSError:
-        return
+        return  # nowhere to write: numba compiles in memory
     numba.config.CACHE_DIR = str(d)
+    _prune(base, d, own)
+
+
+def _prune(base: Path, keep: Path, own: bool) -> None:
+    """Other keys' folders under ``base`` (their code can never load again): at once in this
+    source tree's own ``__pycache__``; in a shared folder once unused for SHARED_KEEP_S. Also
+    the unkeyed cache files an older mocapd left in ``__pycache__``."""
+    import time
+
+    now = time.time()
+    for old in base.glob(f"{_KEY_PREFIX}*"):
+        try:
+            if old == keep or not old.is_dir():
+                continue
+            if own or now - max((f.stat().st_mtime for f in old.iterdir()), default=0.0) > SHARED_KEEP_S:
+                shutil.rmtree(old, ignore_errors=True)
+        except OSError:
+            continue
+    if own:
+        for name in KERNEL_MODULES:
+            for f in base.glob(f"{name}.*.nb[ci]"):
+                try:
+                    f.unlink()
+                except OSError:
+                    pass
 
 
 _cache_dir_setup()
@@ -47,10 +115,9 @@ warnings.filterwarnings("ignore", message=r"Cannot cache compiled function", cat
 
 
 def cache_location() -> str:
-    """Where numba keeps the fitting kernels' compiled code: ``NUMBA_CACHE_DIR`` (or the
-    mocapd cache dir chosen for a read-only install), else ``__pycache__`` beside these
-    modules."""
-    d = os.environ.get("NUMBA_CACHE_DIR") or numba.config.CACHE_DIR
+    """Where numba keeps the fitting kernels' compiled code: the ``numba-<key>`` folder
+    (module docstring), or ``__pycache__`` beside these modules when none could be made."""
+    d = numba.config.CACHE_DIR
     if d:
         return str(Path(d).resolve())
     return str(Path(__file__).resolve().parent / "__pycache__")

@@ -6,6 +6,8 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -131,8 +133,58 @@ def test_read_only_install_uses_the_mocapd_cache(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=120)  # fmt: skip
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split()[-1] == str(tmp_path / "cache" / "numba")
-    assert list((tmp_path / "cache" / "numba").rglob("*.nbi")), "no numba cache index written"
+    from mocapd.fitting._jit import kernels_key
+
+    keyed = tmp_path / "cache" / "numba" / f"numba-{kernels_key()}"
+    assert out.stdout.split()[-1] == str(keyed)
+    assert list(keyed.rglob("*.nbi")), "no numba cache index written"
+
+
+def test_kernel_cache_is_keyed_by_every_kernel_module(tmp_path):
+    """numba invalidates a cached kernel only when its own file changes, yet ``_fused``'s
+    kernels compile in those of prior, kinematics and kama: the cache folder is keyed by all
+    of them, so a change to any one (a git pull that touched prior.py alone) is a new folder,
+    never the old compiled code. Every fitting module with kernels is in the key."""
+    import shutil
+
+    from mocapd.fitting import _jit
+
+    pkg = Path(_jit.__file__).resolve().parent
+    with_kernels = {p.stem for p in pkg.glob("*.py") if "@njit" in p.read_text()}
+    assert with_kernels <= set(_jit.KERNEL_MODULES) | {"_jit"}, with_kernels
+    for p in pkg.glob("*.py"):
+        shutil.copy(p, tmp_path / p.name)
+    k0 = _jit.kernels_key(tmp_path)
+    assert k0 == _jit.kernels_key(pkg)
+    assert Path(_jit.cache_location()).name == f"numba-{k0}"
+    (tmp_path / "cli_fit.py").write_text("# not a kernel module\n")
+    assert _jit.kernels_key(tmp_path) == k0
+    for name in _jit.KERNEL_MODULES:
+        f = tmp_path / f"{name}.py"
+        src = f.read_bytes()
+        f.write_bytes(src + b"\n")
+        assert _jit.kernels_key(tmp_path) != k0, name
+        f.write_bytes(src)
+
+
+def test_a_user_numba_cache_dir_gets_the_keyed_folder_and_old_keys_age_out(tmp_path):
+    """Under a user's NUMBA_CACHE_DIR (which other installs may share) the kernels go into
+    their keyed folder; another key's folder is left while recently used and removed once
+    unused for SHARED_KEEP_S."""
+    from mocapd.fitting._jit import SHARED_KEEP_S, kernels_key
+
+    recent, stale = tmp_path / "numba-recent", tmp_path / "numba-stale"
+    for d in (recent, stale):
+        d.mkdir()
+        (d / "x.nbi").write_text("")
+    old = time.time() - SHARED_KEEP_S - 60
+    os.utime(stale / "x.nbi", (old, old))
+    code = "import numba, mocapd.fitting._jit\nprint(numba.config.CACHE_DIR)\n"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-1] == str(tmp_path / f"numba-{kernels_key()}")
+    assert recent.is_dir() and not stale.exists()
 
 
 def test_exp_kernel_and_kama_helpers_match_numpy():
