@@ -7,8 +7,10 @@ the rest keypoints ``Xbar`` of the body model (zero pose, given ``betas``) and
 the observed keypoints ``X`` (Halpe-26 order):
 
 - one child: the axis-angle between the rest bone and the observed bone
-  (eq. 2); the bone is the vector between the (confidence-weighted) mean of
-  its "from" keypoints and of its "to" keypoints;
+  (eq. 2); the bone is the vector between the mean of its "from" keypoints
+  and that of its "to" keypoints, from the first of its alternatives (ONE_CHILD)
+  whose keypoints are all present, seen or filled in from their rigid set (plain
+  means: only neck -> mid-ears has more than one keypoint);
 - several children: confidence-weighted Kabsch/SVD (eq. 3) between the rest
   and observed keypoints of the joint's neighbourhood (centred);
 - childless or unobservable joints: zero.
