@@ -18,6 +18,14 @@ def pose2sim_demo():
         pytest.skip(f"Pose2Sim demo not available: {e}")
 
 
+@pytest.fixture(scope="module")
+def toy():
+    """The procedural toy body (numpy only, deterministic), one per test module."""
+    from mocapd.fitting.toy_body import make_toy_body
+
+    return make_toy_body()
+
+
 @pytest.fixture
 def torch_one_thread():
     """Torch on one thread for the test (2 shared cores: one thread is faster than two

@@ -17,11 +17,6 @@ J = {n: i for i, n in enumerate(SMPL_JOINTS)}
 
 
 @pytest.fixture(scope="module")
-def toy():
-    return make_toy_body()
-
-
-@pytest.fixture(scope="module")
 def toy_pd():
     return make_toy_body(posedirs=True)
 

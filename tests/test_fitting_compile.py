@@ -17,16 +17,10 @@ from mocapd.daemon.config import FittingConfig
 from mocapd.fitting import _fused
 from mocapd.fitting._jit import python_twin
 from mocapd.fitting.streaming import StreamingFitter
-from mocapd.fitting.toy_body import make_toy_body
 from mocapd.fitting.types import Keypoints3D
 
 sys.path.insert(0, str(Path(__file__).parent))
 from motions import smooth_motion  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def toy():
-    return make_toy_body()
 
 
 def _frames(toy, T, seed=0):

@@ -12,12 +12,6 @@ from mocapd.fitting.kama import Kama
 from mocapd.fitting.prior import sample_limited_poses
 from mocapd.fitting.refine import FitState, FrameData, Refiner, View
 from mocapd.fitting.rotations import rotvec_to_rotmat
-from mocapd.fitting.toy_body import make_toy_body
-
-
-@pytest.fixture(scope="module")
-def toy():
-    return make_toy_body()
 
 
 @pytest.fixture(scope="module")

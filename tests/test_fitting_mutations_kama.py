@@ -17,7 +17,6 @@ from mocapd.fitting.kama import Kama, procrustes_scale_trans, sanitize
 from mocapd.fitting.kinematics import exp_and_right_jacobian, right_jacobian
 from mocapd.fitting.prior import LIMIT_HI, LIMIT_LO, PosePrior, sample_limited_poses
 from mocapd.fitting.rotations import rotmat_to_rotvec, rotvec_to_rotmat, swing_twist
-from mocapd.fitting.toy_body import make_toy_body
 from mocapd.fitting.types import HALPE_26, SMPL_JOINTS
 from mocapd.fitting.types import HALPE_INDEX as H
 
@@ -37,11 +36,6 @@ KP_MIRROR = _mirror_index(list(HALPE_26))
 J_MIRROR = _mirror_index(list(SMPL_JOINTS))
 P_FLIP = np.array([-1.0, 1.0, 1.0])
 AA_FLIP = np.array([1.0, -1.0, -1.0])
-
-
-@pytest.fixture(scope="module")
-def toy():
-    return make_toy_body()
 
 
 @pytest.fixture(scope="module")

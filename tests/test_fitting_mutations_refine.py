@@ -19,16 +19,10 @@ from mocapd.fitting.kama import KamaResult
 from mocapd.fitting.refine import FitState, FrameData, Refiner, View
 from mocapd.fitting.rotations import rotmat_to_rotvec, rotvec_to_rotmat
 from mocapd.fitting.streaming import StreamingFitter, views_for
-from mocapd.fitting.toy_body import make_toy_body
 from mocapd.fitting.types import HALPE_INDEX, Keypoints3D
 
 sys.path.insert(0, str(Path(__file__).parent))
 from motions import smooth_motion  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def toy():
-    return make_toy_body()
 
 
 def _kp(xyz, t=0, conf=None, **kw):

@@ -8,7 +8,6 @@ import pytest
 from mocapd.fitting.kama import Kama, kabsch, kama, procrustes_scale_trans, swing_between
 from mocapd.fitting.prior import sample_limited_poses
 from mocapd.fitting.rotations import rotvec_to_rotmat, swing_twist
-from mocapd.fitting.toy_body import make_toy_body
 from mocapd.fitting.types import HALPE_INDEX as H
 from mocapd.fitting.types import SMPL_JOINTS
 
@@ -16,11 +15,6 @@ J = {n: i for i, n in enumerate(SMPL_JOINTS)}
 # joints KAMA determines from the keypoints (and whose rotations come back on twist-free poses)
 SEEN = [J[n] for n in ("l_hip", "r_hip", "l_knee", "r_knee", "l_shoulder", "r_shoulder",
                        "l_elbow", "r_elbow", "l_ankle", "r_ankle")]  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def toy():
-    return make_toy_body()
 
 
 @pytest.fixture(scope="module")

@@ -14,11 +14,6 @@ from mocapd.fitting.rotations import rotvec_to_rotmat, swing_twist
 from mocapd.fitting.toy_body import make_toy_body
 
 
-@pytest.fixture(scope="module")
-def toy():
-    return make_toy_body()
-
-
 def _fd(f, x, eps=1e-6):
     g = np.zeros((np.size(f(x)), x.size))
     for i in range(x.size):

@@ -20,11 +20,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 from motions import smooth_motion  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def toy():
-    return make_toy_body()
-
-
 def _motion(T, seed=0):
     """A smooth motion: interpolation between two limited poses, turning root."""
     return smooth_motion(T, np.random.default_rng(seed))
