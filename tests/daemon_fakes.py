@@ -108,6 +108,23 @@ class FakeCamera:
         self.is_open = False
 
 
+class GapRig(FakeRig):
+    """A FakeRig whose cameras skip frames 20..49 (0.6 s at 50 fps: a camera that went away
+    and came back)."""
+
+    def open_camera(self, cfg, model=None):
+        cam = FakeCamera(self, cfg.name, model)
+        read = cam.read
+
+        def jumping(timeout):
+            if cam.seq == 20:
+                cam.seq = 50
+            return read(timeout)
+
+        cam.read = jumping
+        return cam
+
+
 class FakeDetector:
     """uv = a fixed pattern moved by the frame's seq; ``meta`` flags: nan, none."""
 

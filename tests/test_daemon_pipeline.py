@@ -394,26 +394,13 @@ def test_every_stage_restarts_on_one_rule_after_a_silence():
     a frame without a person, so the fitter and the pose filter went on from the pose before
     the silence and the sinks heard "tracking". Now TrackingState.lost_at decides for all:
     the first set back is "reacquired", the fitter restarts and the keypoints pass unfiltered."""
-    from daemon_fakes import FakeCamera
-
-    class Silent(FakeRig):  # frames 20..49 never come (0.6 s at 50 fps)
-        def open_camera(self, cfg, model=None):
-            cam = FakeCamera(self, cfg.name, model)
-            read = cam.read
-
-            def jumping(timeout):
-                if cam.seq == 20:
-                    cam.seq = 50
-                return read(timeout)
-
-            cam.read = jumping
-            return cam
+    from daemon_fakes import GapRig
 
     runs = {}
     for enabled in (True, False):
         res, fitter = [], FakeFitter()
         pipe = Pipeline(config(1, filter={"enabled": enabled, "lost_after_s": 0.5}),
-                        make_components(Silent(fps=50, n_frames=70, file_time=True), [FakeSink(queue_len=100)],
+                        make_components(GapRig(fps=50, n_frames=70, file_time=True), [FakeSink(queue_len=100)],
                                         fitter),
                         lossless=True, on_result=res.append)  # fmt: skip
         pipe.start()

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from daemon_fakes import FakeCamera, FakeFitter, FakeRig, FakeSink, config, make_components  # noqa: E402
+from daemon_fakes import FakeFitter, FakeRig, FakeSink, GapRig, config, make_components  # noqa: E402
 
 from mocapd.daemon.mailbox import Closed, KeyedMailbox  # noqa: E402
 from mocapd.daemon.pipeline import Pipeline  # noqa: E402
@@ -44,22 +44,6 @@ def test_a_one_euro_filter_fed_another_shape_starts_afresh_at_that_value():
     assert np.all(f(x + 1, 30 * MS) < x + 1)  # and smooths from there
 
 
-class _Silent(FakeRig):
-    """Frames 20..49 never come (0.6 s at 50 fps: a camera that went away and came back)."""
-
-    def open_camera(self, cfg, model=None):
-        cam = FakeCamera(self, cfg.name, model)
-        read = cam.read
-
-        def jumping(timeout):
-            if cam.seq == 20:
-                cam.seq = 50
-            return read(timeout)
-
-        cam.read = jumping
-        return cam
-
-
 def _poses(filter_cfg):
     from mocapd.fitting.toy_body import make_toy_body
 
@@ -67,7 +51,7 @@ def _poses(filter_cfg):
     fitter.body = make_toy_body()
     out = []
     pipe = Pipeline(config(1, filter=filter_cfg),
-                    make_components(_Silent(fps=50, n_frames=70, file_time=True), [FakeSink(queue_len=100)], fitter),
+                    make_components(GapRig(fps=50, n_frames=70, file_time=True), [FakeSink(queue_len=100)], fitter),
                     lossless=True, on_result=out.append)  # fmt: skip
     try:
         pipe.start()
@@ -353,13 +337,10 @@ def test_the_tracking_share_counts_poses_sent_while_tracking_or_reacquired_only(
     assert run.tracked == 2 and dict(summary_rows(run))["tracking"] == "50.0 %"
 
 
-def test_a_file_that_stops_opening_after_the_check_fails_the_replay_naming_it():
-    """check_inputs opened it; the pipeline's own open fails (the file changed, a decoder
-    that gives up): run_replay raises, it does not return an empty run as if it had ended."""
+def _flaky_source(opens: list):
+    """A file source that opens once (check_inputs' open) and fails every later open, as a file
+    that changed or a decoder that gives up would; ``opens`` counts the opens."""
     from mocapd.daemon.errors import MocapError
-    from mocapd.daemon.replay import run_replay
-
-    opens = []
 
     class Flaky:
         retry_open = False  # a file: the pipeline does not retry it
@@ -375,6 +356,18 @@ def test_a_file_that_stops_opening_after_the_check_fails_the_replay_naming_it():
         def read(self, timeout):
             return None
 
+    return Flaky
+
+
+def test_a_file_that_stops_opening_after_the_check_fails_the_replay_naming_it():
+    """check_inputs opened it; the pipeline's own open fails (the file changed, a decoder
+    that gives up): run_replay raises, it does not return an empty run as if it had ended."""
+    from mocapd.daemon.errors import MocapError
+    from mocapd.daemon.replay import run_replay
+
+    opens = []
+
+    Flaky = _flaky_source(opens)
     comp = make_components(FakeRig(n_frames=3, file_time=True), [FakeSink(queue_len=100)])
     comp.open_camera = lambda cfg, model=None, **kw: Flaky()
     with pytest.raises(MocapError, match="cannot replay: a.mp4: cannot be decoded"):
@@ -493,20 +486,7 @@ def test_a_replay_ends_as_soon_as_one_file_fails_also_while_another_still_plays(
     opens = []
     released = threading.Event()
 
-    class Flaky:
-        retry_open = False
-
-        def open(self):
-            opens.append(1)
-            if len(opens) > 1:
-                raise MocapError("a.mp4: cannot be decoded")
-
-        def close(self):
-            pass
-
-        def read(self, timeout):
-            return None
-
+    Flaky = _flaky_source(opens)
     class Endless(Flaky):
         def open(self):
             pass
