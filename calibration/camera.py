@@ -120,16 +120,21 @@ class CameraModel:
         """(..., 3) world points → (..., 2) distorted pixels."""
         return self.project_cam(self.world_to_cam(X_world))
 
-    def undistort_points(self, uv_px: np.ndarray) -> np.ndarray:
-        """(..., 2) distorted pixels → (..., 2) normalised image coordinates (x/z, y/z)."""
+    def skew_free_px(self, uv_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K without its skew, (..., 2) the pixels as that K sees them): what OpenCV's
+        skew-free calls (``undistortPoints``, ``solvePnP``) take. A copy only with a skew."""
         uv = np.asarray(uv_px, dtype=np.float64)
-        shape = uv.shape[:-1]
         K0, skew = self._skew_free()
         if skew:
             uv = uv.copy()
             uv[..., 0] -= skew * (uv[..., 1] - self.K[1, 2]) / self.K[1, 1]
+        return K0, uv
+
+    def undistort_points(self, uv_px: np.ndarray) -> np.ndarray:
+        """(..., 2) distorted pixels → (..., 2) normalised image coordinates (x/z, y/z)."""
+        K0, uv = self.skew_free_px(uv_px)
         n = cv2.undistortPoints(uv.reshape(-1, 1, 2), K0, self.dist)
-        return n.reshape(*shape, 2)
+        return n.reshape(*uv.shape[:-1], 2)
 
     def unproject(self, uv_px: np.ndarray, depth_m: np.ndarray | float) -> np.ndarray:
         """(..., 2) distorted pixels and depth (z, metres) → (..., 3) camera-frame points."""

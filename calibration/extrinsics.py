@@ -161,10 +161,7 @@ def _pnp(board: Board, cam: CameraModel, det: BoardDetection) -> tuple[np.ndarra
     obj = board.object_points()[det.ids]
     flags = cv2.SOLVEPNP_IPPE if len(obj) >= 4 else cv2.SOLVEPNP_ITERATIVE
     # OpenCV's PnP reads no skew (K[0, 1]): solved on the corners with the skew taken out
-    K0, skew = cam._skew_free()
-    uv0 = det.uv.astype(np.float64, copy=True)
-    if skew:
-        uv0[:, 0] -= skew * (uv0[:, 1] - cam.K[1, 2]) / cam.K[1, 1]
+    K0, uv0 = cam.skew_free_px(det.uv)
     ok, rv, tv = cv2.solvePnP(obj, uv0, K0, cam.dist, flags=flags)
     if not ok:
         raise CalibrationError(f"solvePnP failed for {det.source}")
