@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+import time
 import types
 import warnings
 from pathlib import Path
@@ -89,8 +90,6 @@ def _prune(base: Path, keep: Path, own: bool) -> None:
     """Other keys' folders under ``base`` (their code can never load again): at once in this
     source tree's own ``__pycache__``; in a shared folder once unused for SHARED_KEEP_S. Also
     the unkeyed cache files an older mocapd left in ``__pycache__``."""
-    import time
-
     now = time.time()
     for old in base.glob(f"{_KEY_PREFIX}*"):
         try:

@@ -151,7 +151,7 @@ def test_kernel_cache_is_keyed_by_every_kernel_module(tmp_path):
 
     pkg = Path(_jit.__file__).resolve().parent
     with_kernels = {p.stem for p in pkg.glob("*.py") if "@njit" in p.read_text()}
-    assert with_kernels <= set(_jit.KERNEL_MODULES) | {"_jit"}, with_kernels
+    assert with_kernels <= set(_jit.KERNEL_MODULES), with_kernels
     for p in pkg.glob("*.py"):
         shutil.copy(p, tmp_path / p.name)
     k0 = _jit.kernels_key(tmp_path)
