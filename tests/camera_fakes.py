@@ -476,6 +476,15 @@ def write_video(path, frames, fps: float, fourcc: str = "MJPG"):
     return path
 
 
+def write_blank_images(folder, n: int, hw: tuple[int, int]):
+    """``n`` black PNGs of ``hw`` (height, width) named f00.png, f01.png, ... in a new
+    ``folder``. -> folder"""
+    folder.mkdir()
+    for i in range(n):
+        cv2.imwrite(str(folder / f"f{i:02d}.png"), np.zeros((*hw, 3), np.uint8))
+    return folder
+
+
 def noisy_video(path, n: int, fps: float = 30.0, seed: int = 3):
     """An MJPG AVI of ``n`` noisy 64x48 frames (each a few kB: a cut lands inside the frames);
     skips the test when this OpenCV build cannot write video."""

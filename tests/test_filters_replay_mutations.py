@@ -238,13 +238,9 @@ class _NobodyDetector:
 
 
 def _images(tmp_path, n):
-    import cv2
+    from tests.camera_fakes import write_blank_images
 
-    d = tmp_path / "imgs"
-    d.mkdir()
-    for i in range(n):
-        cv2.imwrite(str(d / f"f{i:02d}.png"), np.zeros((48, 64, 3), np.uint8))
-    return d
+    return write_blank_images(tmp_path / "imgs", n, (48, 64))
 
 
 def test_keypoints_max_frames_stops_after_exactly_that_many_and_images_get_fps_timestamps(tmp_path, monkeypatch):

@@ -747,13 +747,9 @@ class _ScriptedDetector:
 
 
 def _image_folder(tmp_path, n):
-    import cv2
+    from tests.camera_fakes import write_blank_images
 
-    d = tmp_path / "imgs"
-    d.mkdir()
-    for i in range(n):
-        cv2.imwrite(str(d / f"f{i:02d}.png"), np.zeros((1920, 1080, 3), np.uint8))
-    return d
+    return write_blank_images(tmp_path / "imgs", n, (1920, 1080))
 
 
 def test_keypoints_verb_marks_what_it_could_not_place_as_missing(tmp_path, monkeypatch):
