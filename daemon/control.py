@@ -189,6 +189,7 @@ class ControlServer:
             self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
             check_runtime_dir(self.path.parent)
             self._lock_fd = _take_lock(self.path.parent / LOCK_NAME, self.path)
+            s = None
             try:
                 if os.path.lexists(self.path):
                     state, pid = _probe(self.path)
@@ -204,6 +205,8 @@ class ControlServer:
                 st = os.lstat(self.path)
                 self._bound = (st.st_dev, st.st_ino)
             except BaseException:
+                if s is not None:  # (a bind that failed: a path too long, a folder gone)
+                    s.close()
                 self._release_lock()
                 raise
         except OSError as e:

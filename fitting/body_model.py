@@ -547,18 +547,19 @@ def _load_file(path: Path, head: bytes) -> BodyModel:
     if head != b"PK\x03\x04":
         raise ModelError(f"{path}: not a body model: neither an .npz (zip) nor an SMPL .pkl "
                          f"(starts with {head!r})")  # fmt: skip
-    try:
-        z = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:
-        raise ModelError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from e  # corrupt zip
-    with z:  # only the members a loader asks for are read (an unused one may be anything)
-        d = _NpzMembers(z, path)
-        if _str(d, "kind") == FORMAT_KIND:
-            return _from_mocapd_npz(d, path)
-        if "kintree_table" in d or "f" in d:
-            from mocapd.fitting.smpl_io import smpl_arrays_to_model
+    with open(path, "rb") as fh:  # (np.load leaves its own file open when a zip is corrupt)
+        try:
+            z = np.load(fh, allow_pickle=False)
+        except (ValueError, OSError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:
+            raise ModelError(f"{path}: not a readable npz file ({type(e).__name__}: {e})") from e  # corrupt zip
+        with z:  # only the members a loader asks for are read (an unused one may be anything)
+            d = _NpzMembers(z, path)
+            if _str(d, "kind") == FORMAT_KIND:
+                return _from_mocapd_npz(d, path)
+            if "kintree_table" in d or "f" in d:
+                from mocapd.fitting.smpl_io import smpl_arrays_to_model
 
-            return smpl_arrays_to_model(d, name=path.stem)
+                return smpl_arrays_to_model(d, name=path.stem)
     raise ModelError(f"{path}: neither a mocapd body model nor an SMPL model file")
 
 

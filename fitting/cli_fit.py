@@ -60,10 +60,11 @@ def load_input(path) -> dict:
     path = Path(path)
     d = None
     try:
-        z = np.load(path, allow_pickle=False)
-        if isinstance(z, np.lib.npyio.NpzFile):
-            with z:
-                d = {k: z[k] for k in z.files}
+        with open(path, "rb") as fh:  # (np.load leaves its own file open when a zip is corrupt)
+            z = np.load(fh, allow_pickle=False)
+            if isinstance(z, np.lib.npyio.NpzFile):
+                with z:
+                    d = {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:
         # a truncated or corrupt zip (BadZipFile, zlib.error, EOFError; RuntimeError: an
         # encrypted member or an unknown compression method), a pickle, a text file

@@ -325,6 +325,43 @@ def test_a_crash_after_the_npz_is_in_place_does_not_duplicate_it(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
 
 
+@pytest.mark.parametrize("damage", ["truncated", "zeros", "npy"])
+def test_a_damaged_file_under_the_takes_name_is_left_alone(tmp_path, damage):
+    """The take's name holds a file that is not a readable npz (a write the disk lost, a user's
+    file): the interrupted take is recovered beside it, the file left as it is, and a sink on
+    that path starts and records (a damaged zip was an uncaught BadZipFile: the sink never
+    ran and `mocapd recover` printed a traceback)."""
+    w = AmassWriter(tmp_path / "d.npz")
+    for p in _poses(8):
+        w.write(p)
+    w.flush()
+    copy = w.journal.read_bytes()
+    w.close()
+    if damage == "truncated":
+        bad = (tmp_path / "d.npz").read_bytes()[:300]
+    elif damage == "zeros":
+        bad = b"PK\x03\x04" + bytes(200)
+    else:
+        np.save(tmp_path / "x.npy", np.zeros(3))
+        bad = (tmp_path / "x.npy").read_bytes()
+        (tmp_path / "x.npy").unlink()
+    (tmp_path / "d.npz").write_bytes(bad)
+    w.journal.write_bytes(copy)
+    assert recover(w.journal) == (tmp_path / "d-2.npz", "")
+    assert (tmp_path / "d.npz").read_bytes() == bad
+    assert np.load(tmp_path / "d-2.npz")["poses"].shape == (8, 72)
+    w.journal.write_bytes(copy)  # again, for a sink to find at its start
+    (s,) = build_sinks([OutputConfig(kind="amass", path="d.npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, _poses(5, seed=4))
+    s.stop(2.0)
+    st = s.stats()
+    assert st["errors"] == 0 and st["processed"] == 5, st
+    assert np.load(tmp_path / "d-3.npz")["poses"].shape == (8, 72)  # the journal, recovered
+    assert np.load(tmp_path / "d-4.npz")["poses"].shape == (5, 72)  # the new take
+    assert (tmp_path / "d.npz").read_bytes() == bad
+
+
 def test_a_dead_process_temporary_file_is_removed(tmp_path):
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True).stdout.strip()  # fmt: skip

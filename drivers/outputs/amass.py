@@ -50,6 +50,8 @@ import re
 import socket
 import threading
 import time
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -185,10 +187,14 @@ def _same_take(npz: Path, rec: np.ndarray, fps: float | None, n_betas: int) -> b
     """``npz`` already holds exactly these records' frames (a crash after the npz was
     renamed into place, before its journal was removed)."""
     try:
-        with np.load(npz) as z:
+        # (a file of our own: np.load leaves its own open when the zip is damaged)
+        with open(npz, "rb") as fh, np.load(fh) as z:
             want = _npz_arrays(rec, fps, n_betas)
             return np.array_equal(z["timestamps_ns"], want["timestamps_ns"]) and np.array_equal(z["poses"], want["poses"])
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, ValueError, EOFError, RuntimeError, TypeError, AttributeError, zipfile.BadZipFile,
+            zlib.error):
+        # a damaged npz, or another file under the take's name (an .npy: no context manager):
+        # not this take; the journal goes to the next free name and that file is left alone
         return False
 
 

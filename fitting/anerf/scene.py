@@ -28,8 +28,8 @@ def read_scene_header(path: str | Path) -> dict:
     from mocapd.daemon.errors import RecordingError
 
     try:
-        with np.load(path, allow_pickle=False) as z:
-            header = json.loads(str(z["header"]))
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # (np.load's own file
+            header = json.loads(str(z["header"]))  # stays open when the zip is corrupt)
     except (OSError, KeyError, ValueError, EOFError, TypeError, AttributeError, zipfile.BadZipFile) as e:
         # (TypeError / AttributeError: an .npy under an .npz name loads as an array)
         raise RecordingError(f"{path}: not a refine scene ({type(e).__name__}: {e})") from e
@@ -104,16 +104,16 @@ class RefineScene:
     @classmethod
     def load(cls, path: str | Path) -> RefineScene:
         header = read_scene_header(path)
-        z = np.load(path, allow_pickle=False)
         cams = [CameraModel(c["name"], np.array(c["K"]), np.array(c["dist"]), tuple(c["size_wh"]),
                             np.array(c["R"]), np.array(c["t"])) for c in header["cameras"]]
-        return cls(
-            images=z["images"], masks=z["masks"], valid=z["valid"], cameras=cams, background=z["background"],
-            pose_aa=z["pose_aa"], trans=z["trans"], betas=z["betas"], scale=z["scale"],
-            rest_joints=z["rest_joints"], timestamps_ns=z["timestamps_ns"], parents=z["parents"],
-            fps=float(header["fps"]), gt_joints=z["gt_joints"] if "gt_joints" in z else None,
-            meta=header.get("meta", {}),
-        )
+        with np.load(path, allow_pickle=False) as z:  # every member read here: closed after
+            return cls(
+                images=z["images"], masks=z["masks"], valid=z["valid"], cameras=cams, background=z["background"],
+                pose_aa=z["pose_aa"], trans=z["trans"], betas=z["betas"], scale=z["scale"],
+                rest_joints=z["rest_joints"], timestamps_ns=z["timestamps_ns"], parents=z["parents"],
+                fps=float(header["fps"]), gt_joints=z["gt_joints"] if "gt_joints" in z else None,
+                meta=header.get("meta", {}),
+            )
 
 
 # ------------------------------------------------------------------ helpers
