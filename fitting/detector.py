@@ -118,6 +118,9 @@ class BlazePoseDetector:
         reg = reg[0].astype(np.float64)
         s = 1.0 / (1.0 + np.exp(-np.clip(sc[0, :, 0].astype(np.float64), -100, 100)))
         keep = np.nonzero(s >= self.min_score)[0]
+        # a box without extent (or not finite) is no person: it overlaps nothing, itself
+        # included, and its weighted-NMS group would be empty (a NaN detection)
+        keep = keep[(reg[keep, 2] > 0) & (reg[keep, 3] > 0) & np.isfinite(reg[keep, :12]).all(1)]
         if keep.size == 0:
             return []
         a = self.anchors[keep]
@@ -142,6 +145,7 @@ class BlazePoseDetector:
         while remaining.size:
             i = remaining[0]
             ious = _iou(boxes[i], boxes[remaining])
+            ious[0] = 1.0  # (i itself: its group, and gone from what remains, whatever its box)
             grp = remaining[ious > 0.3]
             wts = scores[grp][:, None]
             box = (boxes[grp] * wts).sum(0) / wts.sum()
