@@ -35,6 +35,11 @@ a model that follows one plugs in without code::
 ``regressed`` outputs hold ``(K * values_per_keypoint)`` numbers with
 ``fields`` naming them (x, y, z, visibility, presence; x, y in input pixels);
 ``activation`` says which fields are logits ("sigmoid").
+
+Every key and value is checked when the spec loads (:func:`load_spec`): a value of the wrong
+type or range, an unknown key (a typo) or an unknown section is a ModelError naming the file,
+the section or output and the key, so ``mocapd check-config`` and start-up refuse it instead
+of every frame failing later.
 """
 
 from __future__ import annotations
@@ -131,45 +136,149 @@ def _need(d: dict, key: str, where: str):
     return d[key]
 
 
+# What a spec may say, by section and output kind: each key's check (a value that fails is
+# refused when the spec loads, naming the file, the section and the key: before, a wrong type
+# such as ``depth_scale = "x"`` passed the load and failed on every frame). Unknown keys are
+# refused too (a typo would otherwise be ignored and its default used without a word).
+def _check(what: str, ok) -> object:
+    """A value check that says what it wants (for the message)."""
+    ok.what = what
+    return ok
+
+
+_str = _check("a string", lambda v: isinstance(v, str))
+_bool = _check("true or false", lambda v: isinstance(v, bool))
+_num = _check("a finite number",
+              lambda v: isinstance(v, int | float) and not isinstance(v, bool) and bool(np.isfinite(v)))
+_pos = _check("a number > 0", lambda v: _num(v) and v > 0)
+_unit = _check("a number in [0, 1]", lambda v: _num(v) and 0.0 <= v <= 1.0)
+_str_list = _check("a list of distinct strings",
+                   lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v) and len(set(v)) == len(v))
+_dims = _check("a list of integers", lambda v: isinstance(v, list) and all(
+    x is None or (isinstance(x, int) and not isinstance(x, bool)) for x in v))
+
+
+def _int_ge(lo: int):
+    return _check(f"an integer >= {lo}", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= lo)
+
+
+def _one_of(*names):
+    return _check("one of " + ", ".join(map(repr, names)), lambda v: v in names)
+
+
+_DEPTH_OPTS = {"depth_scale": _num, "depth_in_crop_pixels": _bool,
+               "depth_unit": _one_of("pixels", "metres", "bone")}
+_OUTPUT_OPTS = {
+    "heatmaps_2p5d": {"depth": _str, "beta": _pos, "conf": _one_of("peak_sigmoid", "peak_prob", "none"),
+                      **_DEPTH_OPTS},
+    "regressed": {"count": _int_ge(1), "fields": _str_list, "activation": _str_list,
+                  "origin": _one_of("centre", "corner"), **_DEPTH_OPTS},
+    "presence": {"activation": _one_of("sigmoid", "none")},
+    "mask": {"activation": _one_of("sigmoid", "none")},
+    "world": {},
+    "heatmaps": {"refine_kernel": _int_ge(0), "refine_min_conf": _unit},
+}
+_COMMON_OPTS = {"name": _str, "kind": _str, "shape": _dims, "layout": _one_of("NCHW", "NHWC")}
+_SECTIONS = {
+    "model": {"name": _str, "file": _str, "family": _str, "keypoints": _str_list},
+    "roi": {"center": _int_ge(0), "scale_point": _int_ge(0), "enlarge": _pos},
+    "detector": {"file": _str, "input": _str, "size": _int_ge(1), "regressors": _str, "scores": _str,
+                 "min_score": _unit, "enlarge": _pos},
+}
+_TOP_KEYS = ("model", "input", "keypoints", "outputs", "halpe", "roi", "detector")
+
+
+def _check_options(d, checks: dict, where: str) -> None:
+    """Every key of table ``d`` known to ``checks`` and its value passing the check."""
+    if not isinstance(d, dict):
+        raise ModelError(f"{where}: must be a table, got {d!r}")
+    for k, v in d.items():
+        if k not in checks:
+            raise ModelError(f"{where}: unknown key {k!r} (known: {', '.join(sorted(checks))})")
+        if not checks[k](v):
+            raise ModelError(f"{where}: {k} must be {checks[k].what}, got {v!r}")
+
+
 def load_spec(path_or_name: str | Path) -> ModelSpec:
     """Parse and check a model spec TOML; errors name the file and the key."""
     path = resolve_model_path(path_or_name)
     try:
-        d = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
+        d = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise ModelError(f"{path}: cannot read model spec: {e}") from e
+    unknown = sorted(set(d) - set(_TOP_KEYS))
+    if unknown:
+        raise ModelError(f"{path}: unknown section or key {unknown[0]!r} (known: {', '.join(_TOP_KEYS)})")
+    for sec, checks in _SECTIONS.items():
+        if sec in d:
+            _check_options(d[sec], checks, f"{path} [{sec}]")
     m = d.get("model", {})
     inp = _need(d, "input", str(path))
     w = f"{path} [input]"
+    if not isinstance(inp, dict):
+        raise ModelError(f"{w}: must be a table, got {inp!r}")
+    known_in = ("name", "width", "height", "layout", "colour", "mean", "std")
+    for k in inp:
+        if k not in known_in:
+            raise ModelError(f"{w}: unknown key {k!r} (known: {', '.join(sorted(known_in))})")
     layout = str(inp.get("layout", "NCHW")).upper()
     colour = str(inp.get("colour", "RGB")).upper()
     if layout not in ("NCHW", "NHWC"):
         raise ModelError(f"{w}: layout must be NCHW or NHWC, got {layout!r}")
     if colour not in ("RGB", "BGR"):
         raise ModelError(f"{w}: colour must be RGB or BGR, got {colour!r}")
-    mean = np.asarray(inp.get("mean", [0.0, 0.0, 0.0]), np.float32).reshape(-1)
-    std = np.asarray(inp.get("std", [1.0, 1.0, 1.0]), np.float32).reshape(-1)
-    if mean.size not in (1, 3) or std.size not in (1, 3) or np.any(std == 0):
+    try:
+        mean = np.asarray(inp.get("mean", [0.0, 0.0, 0.0]), np.float32).reshape(-1)
+        std = np.asarray(inp.get("std", [1.0, 1.0, 1.0]), np.float32).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise ModelError(f"{w}: mean and std must be numbers (one, or one per channel): {e}") from e
+    if (mean.size not in (1, 3) or std.size not in (1, 3) or np.any(std == 0)
+            or not (np.isfinite(mean).all() and np.isfinite(std).all())):  # fmt: skip
         raise ModelError(f"{w}: mean/std must have 1 or 3 values, std non-zero")
-    kps = tuple(d.get("keypoints") or _need(m, "keypoints", f"{path} [model]"))
+    kps = d.get("keypoints") or _need(m, "keypoints", f"{path} [model]")
+    if not (_str_list(kps) and kps):
+        raise ModelError(f"{path}: keypoints must be a list of distinct names, got {kps!r}")
+    kps = tuple(kps)
     kidx = {n: i for i, n in enumerate(kps)}
     outs = []
-    for i, o in enumerate(_need(d, "outputs", str(path))):
+    outputs = _need(d, "outputs", str(path))
+    if not (isinstance(outputs, list) and all(isinstance(o, dict) for o in outputs)):
+        raise ModelError(f"{path}: outputs must be [[outputs]] tables")
+    for i, o in enumerate(outputs):
         name = _need(o, "name", f"{path} outputs[{i}]")
         kind = _need(o, "kind", f"{path} outputs[{i}]")
+        where = f"{path} outputs[{i}] ({name})"
         if kind not in OUTPUT_KINDS:
-            raise ModelError(
-                f"{path} outputs[{i}] ({name}): kind must be one of {OUTPUT_KINDS}, got {kind!r}"
-            )
+            raise ModelError(f"{where}: kind must be one of {OUTPUT_KINDS}, got {kind!r}")
         if kind == "heatmaps_2p5d":
-            _need(o, "depth", f"{path} outputs[{i}] ({name})")
+            _need(o, "depth", where)
         if "count" in o and not (type(o["count"]) is int and o["count"] >= len(kps)):
-            raise ModelError(f"{path} outputs[{i}] ({name}): count must be an integer >= the "
+            raise ModelError(f"{where}: count must be an integer >= the "
                              f"{len(kps)} keypoints, got {o['count']!r}")
+        if kind != "ignore":
+            _check_options(o, _COMMON_OPTS | _OUTPUT_OPTS[kind], where)
+        if kind == "regressed":
+            fields = o.get("fields", ["x", "y", "z", "visibility", "presence"])
+            if not {"x", "y"} <= set(fields):
+                raise ModelError(f"{where}: fields must include 'x' and 'y', got {fields!r}")
+            extra_act = sorted(set(o.get("activation", [])) - set(fields))
+            if extra_act:
+                raise ModelError(f"{where}: activation names {extra_act}, which are not in fields {fields!r}")
         outs.append(
             OutputSpec(name, kind, {k: v for k, v in o.items() if k not in ("name", "kind")})
         )
+    roi = d.get("roi", {})
+    if ("center" in roi) != ("scale_point" in roi):
+        raise ModelError(f"{path} [roi]: give center and scale_point together (landmark indices)")
+    reg = next((o for o in outs if o.kind == "regressed"), None)
+    n_points = int(reg.get("count", len(kps))) if reg is not None else len(kps)
+    for k in ("center", "scale_point"):
+        if k in roi and roi[k] >= n_points:
+            raise ModelError(f"{path} [roi]: {k} = {roi[k]} is not a landmark index (the model "
+                             f"gives {n_points})")  # fmt: skip
     hm = d.get("halpe", {})
+    if not isinstance(hm, dict):
+        raise ModelError(f"{path} [halpe]: must be a table, got {hm!r}")
     unknown = set(hm) - set(HALPE_26)
     if unknown:
         raise ModelError(f"{path} [halpe]: not Halpe-26 names: {sorted(unknown)}")
@@ -179,6 +288,8 @@ def load_spec(path_or_name: str | Path) -> ModelSpec:
         if v is None:
             halpe_map.append(())
             continue
+        if not (isinstance(v, str) or (isinstance(v, list) and all(isinstance(n, str) for n in v))):
+            raise ModelError(f"{path} [halpe] {hn}: give a keypoint name, or two in a list, got {v!r}")
         names = [v] if isinstance(v, str) else list(v)
         for n in names:
             if n not in kidx:

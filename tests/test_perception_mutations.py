@@ -8,6 +8,9 @@ Euro paper's formula, exact synthetic cameras), not from our own code's output."
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -453,6 +456,47 @@ def test_a_spec_size_or_count_that_cannot_be_is_refused_at_load(tmp_path, edit, 
     load_spec(p)
 
 
+@pytest.mark.parametrize("edit,match", [
+    # a value of the wrong type or range: each had passed the load, then failed on every frame
+    # (float("x") in the decoder) or was silently taken for something else
+    (dict(output_extra='depth_scale = "x"'), r"outputs\[0\] \(y\): depth_scale must be a finite number, got 'x'"),
+    (dict(output_extra="depth_scale = nan"), r"depth_scale must be a finite number, got nan"),
+    (dict(output_extra='origin = "center"'), r"origin must be one of 'centre', 'corner', got 'center'"),
+    (dict(output_extra="fields = 3"), r"fields must be a list of distinct strings, got 3"),
+    (dict(output_extra='fields = ["x", "z"]'), r"fields must include 'x' and 'y'"),
+    (dict(output_extra='activation = ["score"]'), r"activation names \['score'\], which are not in fields"),
+    (dict(output_extra="depth_in_crop_pixels = 1"), r"depth_in_crop_pixels must be true or false, got 1"),
+    (dict(output_extra="depht_scale = 0.25"), r"outputs\[0\] \(y\): unknown key 'depht_scale'"),
+    (dict(kind="heatmaps_2p5d", output_extra='depth = "d"\nbeta = 0'), r"beta must be a number > 0, got 0"),
+    (dict(kind="heatmaps_2p5d", output_extra='depth = "d"\nconf = "max"'), r"conf must be one of 'peak_sigmoid'"),
+    (dict(kind="heatmaps_2p5d", output_extra="depth = 3"), r"depth must be a string, got 3"),
+    (dict(input_extra='std = "x"'), r"\[input\]: mean and std must be numbers"),
+    (dict(input_extra="mean = [0.5, nan, 0.5]"), r"\[input\]: mean/std must have 1 or 3 values"),
+    (dict(input_extra='colour = "RGB"\ncolor = "BGR"'), r"\[input\]: unknown key 'color'"),
+    (dict(halpe="nose = 3"), r"\[halpe\] nose: give a keypoint name, or two in a list, got 3"),
+    (dict(extra="[roi]\ncenter = 5\nscale_point = 1"), r"\[roi\]: center = 5 is not a landmark index \(the model gives 2\)"),
+    (dict(extra="[roi]\ncenter = 0"), r"\[roi\]: give center and scale_point together"),
+    (dict(extra="[roi]\nenlarge = -1.0"), r"\[roi\]: enlarge must be a number > 0, got -1.0"),
+    (dict(extra='[detector]\nsize = "224"'), r"\[detector\]: size must be an integer >= 1, got '224'"),
+    (dict(extra="[detector]\nmin_score = 2"), r"\[detector\]: min_score must be a number in \[0, 1\], got 2"),
+    (dict(extra='[detecter]\nfile = "d.onnx"'), r"unknown section or key 'detecter'"),
+])
+def test_a_spec_value_of_the_wrong_type_or_an_unknown_key_is_refused_at_load(tmp_path, edit, match):
+    f = dict(input_extra="", kind="regressed", output_extra="", halpe='nose = "a"', extra="") | edit
+    p = tmp_path / "bad.toml"
+    p.write_text(_SPEC_OK.format(**{k: v for k, v in f.items() if k != "extra"}) + f["extra"])
+    with pytest.raises(ModelError, match=r"bad\.toml.*" + match):
+        load_spec(p)
+
+
+def test_a_spec_that_is_not_utf8_is_refused_naming_it(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_bytes(_SPEC_OK.format(input_extra="", kind="regressed", output_extra="",
+                                  halpe='nose = "a"').encode().replace(b'name = "x"', b'name = "\xb7"'))
+    with pytest.raises(ModelError, match=r"bad\.toml: cannot read model spec"):
+        load_spec(p)
+
+
 @pytest.mark.parametrize("layout", ["NHWC", "NCHW"])
 def test_preprocess_feeds_rgb_in_the_spec_layout(tmp_path, layout):
     """colour = "RGB": the first channel is the frame's red; a crop that is not square in its
@@ -841,6 +885,41 @@ def test_the_detector_input_is_the_letterboxed_rgb_frame_at_pixel_centres():
         assert val[j, 60, 1] == pytest.approx(want, abs=1.0), j
     assert (val[:, :48] < 0.5).all() and (val[:, 176:] < 0.5).all()  # the black bars
     assert (val[..., 2] < 0.5).all()  # no blue anywhere: the channels are RGB
+
+
+_NO_EXTENT = """
+import sys, numpy as np
+sys.path.insert(0, {tests!r})
+from test_perception_mutations import _blazepose_detector
+reg = np.zeros((2254, 12))
+logits = np.full(2254, -10.0)
+a, b, c = (10 * 28 + 20) * 2, (20 * 28 + 5) * 2, (3 * 28 + 3) * 2
+logits[[a, b, c]] = [6.0, 5.0, 4.0]
+reg[a, 2:4] = [0.0, 80.0]  # no width
+reg[c, 2:4] = [np.nan, 80.0]
+reg[b, 2:4] = [40.0, 80.0]
+reg[b, 7] = -30.0
+dets = _blazepose_detector(reg, logits).detect(np.zeros((1920, 1080, 3), np.uint8))
+assert len(dets) == 1, dets
+assert np.isfinite(dets[0].box_xyxy).all() and np.isfinite(dets[0].roi.center).all(), dets
+assert abs(dets[0].score - 1 / (1 + np.exp(-5.0))) < 1e-6, dets
+print("ok")
+"""
+
+
+def test_a_confident_box_without_extent_is_no_detection():
+    """A junk model (or a spec's min_score = 0 that lets every anchor through) can score a box
+    of zero or negative width, or a NaN: its IoU with itself is 0, so the weighted NMS never
+    took it out of the remaining boxes and looped for ever, a detection a turn (the perception
+    thread hung and its memory grew without bound); a NaN box gave a NaN detection. Such boxes
+    are dropped, and the NMS takes each box out with its own group; a real box beside them
+    stays. (In a child process: the old loop never ends.)"""
+    code = _NO_EXTENT.format(tests=str(Path(__file__).parent))
+    try:
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    except subprocess.TimeoutExpired:
+        pytest.fail("the detector's NMS did not end")
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
 
 
 def test_a_detection_becomes_the_region_of_its_anchor_and_keypoints_in_the_image():
