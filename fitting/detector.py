@@ -169,11 +169,13 @@ class HogDetector:
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
         h, w = image_bgr.shape[:2]
         k = min(1.0, self.max_side / max(h, w))
-        img = (
-            cv2.resize(image_bgr, (round(w * k), round(h * k)), interpolation=cv2.INTER_AREA)
-            if k < 1
-            else image_bgr
-        )
+        size = (round(w * k), round(h * k))
+        win_w, win_h = self.hog.winSize
+        if size[0] < win_w or size[1] < win_h:
+            # no window fits, so no person can be found; and OpenCV's detectMultiScale corrupts
+            # the heap on an image smaller than its window (the process aborts: "double free")
+            return []
+        img = cv2.resize(image_bgr, size, interpolation=cv2.INTER_AREA) if k < 1 else image_bgr
         rects, weights = self.hog.detectMultiScale(
             img, winStride=(8, 8), padding=(16, 16), scale=1.05
         )

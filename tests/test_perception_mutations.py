@@ -922,6 +922,25 @@ def test_a_confident_box_without_extent_is_no_detection():
     assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
 
 
+_HOG_SMALL = """
+import numpy as np
+from mocapd.fitting.detector import HogDetector
+d = HogDetector()
+for h, w in [(1, 1), (3, 2), (48, 27), (127, 64), (128, 63), (1, 2000), (2000, 1), (4000, 10)]:
+    assert d.detect(np.full((h, w, 3), 128, np.uint8)) == [], (h, w)
+assert isinstance(d.detect(np.full((128, 64, 3), 128, np.uint8)), list)  # the window itself: runs
+print("ok")
+"""
+
+
+def test_hog_on_an_image_smaller_than_its_window_finds_no_one_and_does_not_abort():
+    """OpenCV's HOG detectMultiScale corrupted the heap on an image smaller than its 64 x 128
+    window (the process aborted: "double free or corruption"), and a 1-pixel-wide frame
+    resized to zero width raised cv2.error. (In a child process: the old code aborts it.)"""
+    r = subprocess.run([sys.executable, "-c", _HOG_SMALL], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", (r.returncode, r.stderr[-2000:])
+
+
 def test_a_detection_becomes_the_region_of_its_anchor_and_keypoints_in_the_image():
     """One box on the stride-8 anchor of row 10, column 20 (MediaPipe's SsdAnchorsCalculator:
     rows outer, columns inner, two anchors a cell; centre ((20.5, 10.5) / 28) of the input),
