@@ -105,6 +105,8 @@ def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
     else:
         return []
     have3d = kp.conf > 0
+    fin = np.isfinite(kp.xyz_m).all(1)  # a non-finite 3D keypoint gates its 2D out, as one far off
+    xyz = np.where(fin[:, None], kp.xyz_m, 0.0)
     views = []
     for i, name in enumerate(kp.cameras):
         cam = cameras.get(name)
@@ -117,13 +119,13 @@ def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
         uv_u = (np.concatenate([n, np.ones((n.shape[0], 1))], -1) @ cam.K.T)[:, :2]
         R = cam.R @ R0.T  # frame -> camera
         t = cam.t - R @ t0
-        h = (kp.xyz_m @ R.T + t) @ cam.K.T
+        h = (xyz @ R.T + t) @ cam.K.T
         z = np.where(h[:, 2] > 1e-6, h[:, 2], np.inf)
-        d = np.linalg.norm(h[:, :2] / z[:, None] - uv_u, axis=1)
+        d = np.where(fin, np.linalg.norm(h[:, :2] / z[:, None] - uv_u, axis=1), np.inf)
         side = max(cam.size_wh)
         gate = gate_frac * side if side > 64 else 50.0
         conf = np.where(have3d & ~(d <= gate), 0.0, conf)
-        seen = have3d & np.isfinite(z)
+        seen = have3d & fin & np.isfinite(z)
         if not (conf > 0).any() or np.count_nonzero(seen) < 2:
             continue  # nothing to fit, or the person is not in front of this camera
         f_px = float(np.sqrt(cam.K[0, 0] * cam.K[1, 1]))

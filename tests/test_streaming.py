@@ -129,6 +129,29 @@ def test_l2d_with_cameras_in_world_frame(toy):
     assert e2 < 0.5 * e3
 
 
+def test_a_non_finite_3d_keypoint_gates_its_2d_out_without_a_warning(toy):
+    """An inf or NaN 3D keypoint that still has confidence (a triangulation gone wrong) gives
+    its views' 2D keypoint no weight, as one far off would, and no RuntimeWarning (numpy's
+    inf * 0 in the projection had warned on every such frame)."""
+    import warnings
+
+    kp, cams = _scene_views(toy, 800.0, (1280, 720), 2, 0.0)
+    xyz = kp.xyz_m.copy()
+    xyz[3] = np.inf
+    xyz[7, 1] = np.nan
+    bad = Keypoints3D(timestamp_ns=0, xyz_m=xyz, conf=kp.conf, frame="world", cameras=kp.cameras,
+                      uv_px=kp.uv_px, uv_conf=kp.uv_conf)  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        vs = views_for(bad, cams)
+    assert len(vs) == 2
+    for v in vs:
+        assert v.conf[3] == 0.0 and v.conf[7] == 0.0
+        assert (np.delete(v.conf, [3, 7]) == 1.0).all()
+    w_ok = views_for(kp, cams)[0].weight
+    assert vs[0].weight == pytest.approx(w_ok, rel=0.05)  # the median depth of the others
+
+
 def _scene_views(toy, f_px, size_wh, n_views, noise_px, dist_m=3.5):
     """One posed person seen by n_views identical cameras (focal f_px, image size_wh) at
     dist_m, 2D keypoints off by a fixed pattern of noise_px pixels: -> (kp, cameras)."""
