@@ -34,7 +34,7 @@ from mocapd.calibration.intrinsics import (
     Board,
     BoardDetection,
     CalibrationError,
-    detect_board,
+    detect_board_or_none,
     iter_images,
 )
 
@@ -149,7 +149,7 @@ def detect_views(board: Board, sources: Mapping[str, Sequence[str | Path]], prog
         for i, f in _progress(items, len(items), f"detecting board ({cam})", progress):
             for name, img in iter_images([f], every_s=every_s):
                 key = int(name.rsplit("#", 1)[1]) if "#" in name else i
-                d = detect_board(board, img, name, thumb_side=0, **kw)
+                d = detect_board_or_none(board, img, name, thumb_side=0, **kw)
                 if d is not None:
                     dets[key] = d
         out[cam] = dets

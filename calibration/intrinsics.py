@@ -182,11 +182,24 @@ def detect_board(board: Board, image: np.ndarray, source: str = "", detect_max_s
     return BoardDetection(source, (w, h), ids, uv, thumb, ts)
 
 
+def detect_board_or_none(board: Board, image: np.ndarray, source: str = "", **kw) -> BoardDetection | None:
+    """:func:`detect_board`, with an image OpenCV fails to search counted as one without a
+    board (a warning names it): one odd image must not end a calibration."""
+    try:
+        return detect_board(board, image, source, **kw)
+    except cv2.error as e:
+        log.warning("%s: board search failed (%s); counted as no board", source, str(e).strip().splitlines()[-1])
+        return None
+
+
 def _detect_checkerboard(board: Board, gray: np.ndarray, max_side: int):
     h, w = gray.shape
     s0 = min(1.0, max_side / max(h, w))
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    min_side = 4 * (max(board.corners) + 1)  # ~4 px a square at the least
     for s in dict.fromkeys((s0, 0.5 * s0, 1.0)):  # downscaled first, full size last
+        if min(h, w) * s < min_side:
+            continue  # no board to find (and OpenCV's adaptive threshold asserts on a tiny image)
         small = gray if s == 1.0 else cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         ok, cor = cv2.findChessboardCorners(small, board.corners, flags)
         if ok:
@@ -301,7 +314,7 @@ def detect_all(board: Board, sources: Sequence[str | Path], progress: bool = Tru
     missed: list[str] = []
     total = sum(1 for s in sources if Path(s).suffix.lower() in IMAGE_SUFFIXES) or None
     for name, img in _progress(iter_images(sources, every_s=every_s), total, "detecting board", progress):
-        d = detect_board(board, img, name, **kw)
+        d = detect_board_or_none(board, img, name, **kw)
         (dets.append(d) if d is not None else missed.append(name))
     return dets, missed
 

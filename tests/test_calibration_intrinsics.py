@@ -55,6 +55,32 @@ def test_rendered_board_gives_true_focal_length(kind, tmp_path):
     assert np.abs(proj - d0.uv).max() < 1.0
 
 
+def test_an_image_too_small_for_a_board_is_a_view_without_one(tmp_path, monkeypatch):
+    """A thumbnail or a tiny frame in the folder: OpenCV's checkerboard search asserted on it
+    (cv2.error out of `mocapd calibrate intrinsics`, the detections so far lost). It is a view
+    without a board, and the others are still detected; an OpenCV failure on one image is
+    counted the same way, with a warning."""
+    from mocapd.calibration.intrinsics import detect_all
+
+    board = Board("checkerboard", (7, 5), 0.04)
+    imgs = rendered_views(board, 2, seed=1)
+    for i, im in enumerate(imgs):
+        cv2.imwrite(str(tmp_path / f"v{i}.png"), im)
+    cv2.imwrite(str(tmp_path / "thumb.png"), cv2.resize(imgs[0], (20, 14)))
+    cv2.imwrite(str(tmp_path / "strip.png"), imgs[0][:1])
+    dets, missed = detect_all(board, [tmp_path], progress=False)
+    assert sorted(d.source.rsplit("/", 1)[-1] for d in dets) == ["v0.png", "v1.png"]
+    assert sorted(m.rsplit("/", 1)[-1] for m in missed) == ["strip.png", "thumb.png"]
+    import mocapd.calibration.intrinsics as intr
+
+    def fails(*a, **k):
+        raise cv2.error("OpenCV(5) calibinit.cpp: error: (-2:Unspecified error)")
+
+    monkeypatch.setattr(intr.cv2, "findChessboardCorners", fails)
+    dets, missed = detect_all(board, [tmp_path / "v0.png", tmp_path / "v1.png"], progress=False)
+    assert dets == [] and len(missed) == 2
+
+
 def test_bad_view_is_rejected_and_png_written(tmp_path):
     board = Board("charuco", (7, 5), 0.04)
     dets = [detect_board(board, im, f"v{i}") for i, im in enumerate(rendered_views(board, 9, seed=2))]
