@@ -171,6 +171,7 @@ class EventSink(Sink):
         super().__init__(name, queue_len)
         self.reconnect_max_s = reconnect_max_s
         self.connected = False
+        self._faults_logged: set[type] = set()
 
     def _open(self) -> None: ...
     def _handle(self, pose: BodyPose) -> None: ...
@@ -210,6 +211,11 @@ class EventSink(Sink):
                 self._safe_close()
             except MocapError as e:
                 self._error(e)
+            except Exception as e:  # a fault on one pose (a bug, a value a library refuses):
+                self._error(e)  # reported, and the sink goes on with the next pose, not dead
+                if type(e) not in self._faults_logged:  # (once per kind of fault: no log flood)
+                    self._faults_logged.add(type(e))
+                    log.exception("sink %s: a pose failed (%s); skipped, going on", self.name, e)
         # drain what is left (files keep every pose they were given)
         while (pose := self._pop_latest_all()) is not None:
             try:

@@ -144,6 +144,67 @@ def test_vmc_skips_nonfinite():
     s._close()
 
 
+def test_vmc_skips_a_pose_beyond_osc_floats_and_goes_on():
+    """OSC floats are 32-bit: a bone beyond their range (a scale of 1e300) raised pythonosc's
+    OverflowError, which ended the sink for the rest of the session (no more bundles to the
+    avatar). Such a pose is skipped like a NaN one; the next goes out."""
+    got: list = []
+    from pythonosc import dispatcher, osc_server
+
+    d = dispatcher.Dispatcher()
+    d.set_default_handler(lambda addr, *args: got.append(addr))
+    server = osc_server.ThreadingOSCUDPServer(("127.0.0.1", 0), d)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    (s,) = build_sinks([OutputConfig(kind="vmc", udp_port=server.server_address[1])])
+    s.start()
+    try:
+        s.submit(make_pose(np.zeros((24, 3)), scale=1e300, t_ns=1))
+        s.submit(make_pose(np.zeros((24, 3)), t_ns=2))
+        assert wait_for(lambda: s.stats()["processed"] == 2 and len(got) >= 25)
+        st = s.stats()
+        assert st["running"] and st["errors"] == 0 and st["skipped_nonfinite"] == 1, st
+    finally:
+        s.stop(1.0)
+        server.shutdown()
+        server.server_close()
+
+
+def test_an_event_sink_survives_a_fault_on_one_pose(caplog):
+    """An unexpected exception while handling one pose (a bug, a value a library refuses) is
+    counted and logged once per kind, and the sink handles the next poses: it had ended the
+    sink's thread for good."""
+    import logging
+
+    from mocapd.daemon.sinks import EventSink
+
+    class Flaky(EventSink):
+        kind = "flaky"
+
+        def __init__(self):
+            super().__init__("flaky")
+            self.seen = []
+
+        def _handle(self, pose):
+            if pose.seq in (1, 2):
+                raise TypeError(f"cannot take pose {pose.seq}")
+            self.seen.append(pose.seq)
+
+    s = Flaky()
+    s.start()
+    try:
+        with caplog.at_level(logging.ERROR):
+            for k in range(4):
+                s.submit(make_pose(seq=k, t_ns=k))
+                time.sleep(0.05)
+            assert wait_for(lambda: s.stats()["processed"] + s.stats()["errors"] >= 4)
+        st = s.stats()
+        assert st["running"] and s.seen == [0, 3] and st["errors"] == 2, st
+        assert "TypeError: cannot take pose 2" in st["last_error"]
+        assert sum("a pose failed" in r.getMessage() for r in caplog.records) == 1
+    finally:
+        s.stop(1.0)
+
+
 # ----------------------------------------------------------------- WebSocket
 def ws_sink(**kw):
     (s,) = build_sinks([OutputConfig(kind="websocket", tcp_port=0, **kw)])

@@ -70,7 +70,7 @@ def vmc_bones(pose) -> list[tuple[str, np.ndarray, np.ndarray]]:
     return out
 
 
-def build_bundle(pose, t_s: float) -> bytes:
+def build_bundle(pose, t_s: float, bones=None) -> bytes:
     from pythonosc.osc_bundle_builder import IMMEDIATELY, OscBundleBuilder
     from pythonosc.osc_message_builder import OscMessageBuilder
 
@@ -85,7 +85,7 @@ def build_bundle(pose, t_s: float) -> bytes:
     tracking = 0 if pose.tracking == "lost" else 1
     b.add_content(msg("/VMC/Ext/OK", ("i", 1), ("i", 3), ("i", 0), ("i", tracking)))
     b.add_content(msg("/VMC/Ext/Root/Pos", ("s", "root"), *(("f", 0.0),) * 6, ("f", 1.0)))
-    for name, p, q in vmc_bones(pose):
+    for name, p, q in (vmc_bones(pose) if bones is None else bones):
         b.add_content(msg("/VMC/Ext/Bone/Pos", ("s", name), *(("f", float(v)) for v in (*p, *q))))
     return b.build().dgram
 
@@ -114,9 +114,15 @@ class VmcSink(EventSink):
         if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
             self.skipped_nonfinite += 1  # receivers throw on NaN bones: send nothing for this frame
             return
+        bones = vmc_bones(pose)
+        with np.errstate(over="ignore", invalid="ignore"):
+            f32 = np.array([np.r_[p, q] for _, p, q in bones], np.float32)
+        if not np.isfinite(f32).all():  # OSC floats are 32-bit: a value beyond their range is
+            self.skipped_nonfinite += 1  # no bone either (pythonosc raised OverflowError on it)
+            return
         if self._t0_ns is None:
             self._t0_ns = int(pose.timestamp_ns)
-        data = build_bundle(pose, (int(pose.timestamp_ns) - self._t0_ns) * 1e-9)
+        data = build_bundle(pose, (int(pose.timestamp_ns) - self._t0_ns) * 1e-9, bones)
         self.sock.sendto(data, self.addr)
         self.bytes_sent += len(data)
 
