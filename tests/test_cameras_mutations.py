@@ -836,6 +836,19 @@ def test_a_depth_map_of_another_size_is_left_out_not_fatal_to_the_read(tmp_path)
     assert r.complete and len(r.frames["A"]) == 3 and all(f.depth_m is None for f in r.frames["A"])
 
 
+def test_a_depth_map_with_colour_channels_costs_the_depth_not_the_rest_of_the_take(tmp_path):
+    """A 3-channel PNG of the frame's size on /A/depth (a foreign writer): it was attached as
+    depth, the Frame refused its (H, W, 3) shape and the ValueError left read(), so the
+    pipeline ended the camera there. Now the frames play without it."""
+    path = tmp_path / "d.mcap"
+    _take_with_depth(path, 3, depth_shape=(32, 32, 3))
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as cam:
+        got = [cam.read(1.0) for _ in range(3)]
+        assert cam.read(0.1) is None and cam.at_end and cam.skipped == 0
+    assert [f.meta["recorded_seq"] for f in got] == [0, 1, 2]
+    assert all(f.depth_m is None for f in got)
+
+
 def test_a_new_camera_model_mid_take_is_recorded_and_replayed_from_then_on(tmp_path):
     """foxglove.CameraCalibration is written whenever a frame's model is new (a re-calibration,
     a zoom): both are in the file, and the replay's frames carry the model of their time."""

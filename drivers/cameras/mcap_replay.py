@@ -137,7 +137,9 @@ class McapCamera(_TimelineSource):
                 except _UNDECODABLE as e:
                     self._skip(nxt, e)
                     mm = None
-                if mm is not None and mm.shape[:2] == img.shape[:2]:
+                # one value per pixel: a colour PNG of the frame's size would make the Frame
+                # refuse its depth and end the read
+                if mm is not None and mm.ndim == 2 and mm.shape == img.shape[:2]:
                     depth = mm.astype(np.float32) * 1e-3
             if self._last_rec_ns is None:  # this camera's first frame
                 start = start_on_message_clock(self._start_ns, t_rec)
