@@ -821,10 +821,18 @@ def decode_image(payload: dict, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
 
 
 def payload_ns(payload: dict, fallback: int) -> int:
+    """A message's capture time (its payload's, else ``fallback``). ValueError for one outside
+    0 .. 2^63 - 1 ns (the monotonic clock's int64 nanoseconds): a frame time of 2^70 passed on
+    overflowed the jump gate's int64 arithmetic, which ended the pipeline's fusion thread, and
+    every later frame of that camera was dropped as out of order."""
     if "timestamp_ns" in payload:
-        return int(payload["timestamp_ns"])
-    t = payload.get("timestamp")
-    return int(t["sec"]) * 1_000_000_000 + int(t["nsec"]) if t else int(fallback)
+        ns = int(payload["timestamp_ns"])
+    else:
+        t = payload.get("timestamp")
+        ns = int(t["sec"]) * 1_000_000_000 + int(t["nsec"]) if t else int(fallback)
+    if not 0 <= ns < 2**63:
+        raise ValueError(f"time {ns} ns is out of range (0 to 2^63 - 1 ns)")
+    return ns
 
 
 def decode_keypoints(p: dict) -> Keypoints2p5D:

@@ -849,6 +849,30 @@ def test_a_depth_map_with_colour_channels_costs_the_depth_not_the_rest_of_the_ta
     assert all(f.depth_m is None for f in got)
 
 
+@pytest.mark.parametrize("stamp", ['"timestamp_ns": Infinity', '"timestamp": {"sec": 1e400, "nsec": 0}',
+                                   '"timestamp_ns": 1180591620717411303424'])
+def test_a_frame_time_that_is_no_int64_nanosecond_count_is_skipped_and_the_take_plays_on(tmp_path, stamp):
+    """JSON reads Infinity and 1e400 as float infinity: int() raised OverflowError, which left
+    read() and ended the camera at that frame. A time of 2^70 ns was passed on: it overflowed
+    the jump gate's int64 arithmetic (the fusion thread ended) and every later frame was "out of
+    order". Each is a frame that does not decode: skipped, named, counted; the frames after it
+    keep their times."""
+    path = tmp_path / "t.mcap"
+    with _image_take(path, ("/A/image",), 0) as (w, ch):
+        for i in range(4):
+            t = i * 33_333_333
+            data = json.dumps(_jpeg_payload(np.full((32, 32, 3), 20 * i, np.uint8), t, i))
+            if i == 1:
+                data = data[:-1] + ", " + stamp + "}" if "_ns" in stamp else data.replace(
+                    '"timestamp": {"sec": 0, "nsec": 33333333}', stamp)
+            w.add_message(ch["/A/image"], log_time=t, publish_time=t, data=data.encode())
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as cam:
+        got = [cam.read(1.0) for _ in range(3)]
+        assert cam.read(0.1) is None and cam.at_end and cam.skipped == 1
+    assert [f.meta["recorded_seq"] for f in got] == [0, 2, 3]
+    assert [f.meta["recorded_ts_ns"] for f in got] == [0, 66_666_666, 99_999_999]
+
+
 def test_a_new_camera_model_mid_take_is_recorded_and_replayed_from_then_on(tmp_path):
     """foxglove.CameraCalibration is written whenever a frame's model is new (a re-calibration,
     a zoom): both are in the file, and the replay's frames carry the model of their time."""

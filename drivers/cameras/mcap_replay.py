@@ -14,8 +14,8 @@ wrote before the recorder took its start from the first message: a wall-clock st
 with file-time frames), so the first frame's time is the start instead. A truncated
 recording plays up to its last whole chunk, logs what was lost once and says so in
 ``incomplete``. A message that does not decode (an image that is not one, a payload that
-is not JSON) is skipped with a warning naming the file, camera, seq and time, and counted
-in ``skipped``: the rest of the take plays.
+is not JSON, a time that is no int64 nanosecond count) is skipped with a warning naming the
+file, camera, seq and time, and counted in ``skipped``: the rest of the take plays.
 """
 
 from __future__ import annotations
@@ -45,8 +45,9 @@ from mocapd.drivers.recording import (
 log = logging.getLogger("mocapd.cameras")
 
 #: what a message that does not decode raises: not an image, a payload that is not JSON
-#: (``{"_raw": ...}``), or one without the keys an image has
-_UNDECODABLE = (RecordingError, KeyError, TypeError, ValueError, AttributeError)
+#: (``{"_raw": ...}``), one without the keys an image has, or a number JSON reads as infinite
+#: where an integer belongs (``int(inf)``: a time, an image size)
+_UNDECODABLE = (RecordingError, KeyError, TypeError, ValueError, AttributeError, OverflowError)
 _UNREAD = object()
 
 
