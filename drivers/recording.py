@@ -801,15 +801,34 @@ def decode_camera_info(name: str, payload: dict) -> CameraModel:
     from mocapd.calibration.camera import CameraModel
 
     K = np.asarray(payload["K"], dtype=np.float64).reshape(3, 3)
-    return CameraModel(name, K, np.asarray(payload.get("D") or [0.0] * 5, dtype=np.float64),
-                       (int(payload["width"]), int(payload["height"])))  # fmt: skip
+    return _usable(CameraModel(name, K, np.asarray(payload.get("D") or [0.0] * 5, dtype=np.float64),
+                               (int(payload["width"]), int(payload["height"]))))  # fmt: skip
 
 
 def decode_calibration(payload: dict) -> dict[str, CameraModel]:
+    """A ``mocapd.Calibration`` payload → the cameras. ValueError when one of them is not usable
+    (see :func:`_usable`)."""
     from mocapd.calibration.camera import CameraModel
 
-    return {c["name"]: CameraModel(c["name"], _np(c["K"]), _np(c["dist"]), tuple(c["size"]), _np(c["R"]),
-                                   _np(c["t"])) for c in payload["cameras"]}
+    return {c["name"]: _usable(CameraModel(c["name"], _np(c["K"]), _np(c["dist"]), tuple(c["size"]),
+                                           _np(c["R"]), _np(c["t"]))) for c in payload["cameras"]}
+
+
+def _usable(cam: CameraModel) -> CameraModel:
+    """``cam`` when its recorded calibration can be used, else ValueError naming the camera and
+    what is wrong: the checks a calibration file gets (a null in K reads as NaN; a zero K, a
+    zero size, an R that is no rotation). Taken as it was, a NaN or zero K made every 3D
+    keypoint NaN, and a NaN R or t ended triangulation in an SVD that did not converge."""
+    from mocapd.calibration.formats import _not_a_rotation
+
+    problems = cam.intrinsics_problems()
+    if not (np.all(np.isfinite(cam.R)) and np.all(np.isfinite(cam.t))):
+        problems.append("rotation and translation must be finite")
+    elif (why := _not_a_rotation(cam.R)) is not None:
+        problems.append(f"rotation {why}")
+    if problems:
+        raise ValueError(f"camera {cam.name!r}: " + "; ".join(problems))
+    return cam
 
 
 def decode_image(payload: dict, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:

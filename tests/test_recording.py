@@ -503,6 +503,40 @@ def test_replay_keeps_the_recorded_intrinsics(tmp_path):
         assert np.allclose(f.camera_model.K, rig.K) and np.allclose(f.camera_model.t, rig.t)
 
 
+@pytest.mark.parametrize("bad", ["zero K", "NaN t"])
+def test_a_recorded_calibration_that_cannot_be_used_is_refused_naming_what_is_wrong(tmp_path, bad):
+    """A calibration file gets its intrinsics, R and t checked; a recording's was taken as it
+    was: a zero (or null, NaN) K made every 3D keypoint NaN and a NaN t ended triangulation in
+    an SVD that did not converge, on every frame of `mocapd replay`. Now such a camera does not
+    decode: read_calibration names it, replay goes on without the rig's calibration, and the
+    camera plays with its recorded intrinsics when they are usable, else its field of view."""
+    from mocapd.daemon.replay import mcap_calibration
+    from mocapd.drivers.frame import Frame
+
+    fov = CameraModel.from_fov("A", (32, 24), 60.0)
+    if bad == "zero K":
+        cam = CameraModel("A", np.diag([0.0, 0.0, 1.0]), np.zeros(5), (32, 24))
+    else:
+        cam = CameraModel("A", fov.K * 1.5 + np.diag([0, 0, -0.5]), np.zeros(5), (32, 24), t=[np.nan, 0, 0])
+    path = tmp_path / "c.mcap"
+    with McapRecorder(path) as rec:
+        rec.write_calibration({"A": cam}, 10**9)
+        for i in range(3):
+            rec.write_frame(Frame("A", np.full((24, 32, 3), 40 * i, np.uint8), 10**9 + i * 33_333_333, i))
+    why = "fx must be a finite number > 0" if bad == "zero K" else "rotation and translation must be finite"
+    with pytest.raises(ValueError, match=f"camera 'A': {why}"):
+        read_calibration(path)
+    assert mcap_calibration(path) == {}
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as c:
+        models = [c.read(1.0).camera_model for _ in range(3)]
+    for m in models:
+        assert m.intrinsics_problems() == [] and np.isfinite(m.R).all() and np.isfinite(m.t).all()
+    # the field of view of the camera's config (hfov_deg, 70 by default); the NaN-t take's
+    # recorded intrinsics are fine
+    want = CameraModel.from_fov("A", (32, 24), 70.0).K if bad == "zero K" else cam.K
+    assert np.allclose(models[0].K, want)
+
+
 def test_a_cut_recording_says_it_ended_early(tmp_path, frames):
     path, _, _ = _chunked_take(tmp_path, frames)
     cut = tmp_path / "cut.mcap"
