@@ -1000,9 +1000,28 @@ class Pipeline:
                 if self._abort.is_set():
                     continue
                 seq, views = item
-                self._fuse_and_send(views, seq)
+                try:
+                    self._fuse_and_send(views, seq)
+                except Closed:
+                    raise
+                except Exception as e:  # a stage fault never ends the daemon: the set goes on
+                    _stage_error("fusion", e)  # without 3D keypoints (the fit holds or loses it)
+                    self._send_without_3d(views, seq)
         finally:
             self._fit_box.close()
+
+    def _send_without_3d(self, views: dict[str, _View | None], seq: int) -> None:
+        """The fit stage's item for a set whose fusion failed: no 3D keypoints, so every set
+        still gets its result (a lossless replay its row) and the tracking state its frame."""
+        present = [v for v in views.values() if v is not None]
+        if not present:
+            return
+        first = min(present, key=lambda v: v.trace.start_ns)
+        kps = {n: (views[n].kp if views.get(n) is not None else None) for n in self.workers}
+        try:
+            self._fit_box.put(_FitIn(min(v.frame.timestamp_ns for v in present), None, kps, first.trace, seq))
+        except Closed:
+            pass
 
     def _fuse_and_send(self, views: dict[str, _View | None], seq: int) -> None:
         present = {k: v for k, v in views.items() if v is not None}

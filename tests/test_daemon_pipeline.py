@@ -558,6 +558,37 @@ def test_a_stage_that_raises_does_not_stop_the_pipeline():
     assert len(out) == 20 and sum(r.pose is not None for r in out) >= 10
 
 
+def test_a_fusion_fault_costs_its_frame_set_not_the_fusion_thread():
+    """An exception in fusion beyond triangulation and lifting (the keypoint filter, the jump
+    gate) ended the fusion thread: no pose was fitted again while the cameras ran on (a frame
+    time the jump gate's int64 arithmetic overflowed on did it). The set goes on without 3D
+    keypoints and the next ones are fused as before."""
+    rig = FakeRig(fps=60, n_frames=20, file_time=True)
+    out = []
+    pipe = Pipeline(config(1, filter={"enabled": True, "target": "keypoints"}),
+                    make_components(rig, [FakeSink(queue_len=100)]), lossless=True, on_result=out.append)  # fmt: skip
+    real = pipe._kp_filter
+
+    class Flaky:
+        calls = 0
+
+        def reset(self):
+            real.reset()
+
+        def __call__(self, xyz, t_ns, mask):
+            self.calls += 1
+            if self.calls in (3, 4, 9):
+                raise OverflowError("Python int too large to convert to C long")
+            return real(xyz, t_ns, mask)
+
+    pipe._kp_filter = Flaky()
+    pipe.start()
+    assert pipe.wait_done(5)
+    pipe.stop(2)
+    assert len(out) == 20  # every set has its result
+    assert sum(r.kp3d is None for r in out) == 3 and sum(r.pose is not None for r in out) >= 15
+
+
 def test_a_failing_start_stops_what_it_started():
     from mocapd.daemon.errors import ModelError
 
