@@ -726,7 +726,9 @@ def _check_body(f: FittingConfig | None, base: Config, probs: _Problems) -> str:
     if f is None or f.body == "open":
         return "open"
     fb = str(_resolve(base, f.body))
-    if not Path(fb).is_file():
+    if why := _unreadable(Path(fb)):
+        probs.add(("fitting", "body"), why)
+    elif not Path(fb).is_file():
         probs.add(("fitting", "body"), f'body model file not found: {fb} ("open" = the shipped body)')
     return fb
 
@@ -790,8 +792,27 @@ def _check_cameras(data: dict, base: Config, probs: _Problems, check_files: bool
 NO_CAMERAS = "at least one [[cameras]] entry is needed to run"
 
 
+def _unreadable(p: Path) -> str | None:
+    """Why ``p`` cannot be looked at (a name too long, a folder this user may not search), or
+    None: ``Path.is_file()`` / ``is_dir()`` return False only for a file that is not there and
+    raise OSError for these (check-config and run ended in a traceback)."""
+    import errno
+
+    try:
+        p.stat()
+    except ValueError:  # a NUL byte (is_file() says False)
+        return None
+    except OSError as e:
+        if e.errno in (errno.ENOENT, errno.ENOTDIR, errno.EBADF, errno.ELOOP):
+            return None
+        return f"cannot read {p}: {e.strerror or e}"
+    return None
+
+
 def _camera_file_problem(c: CameraConfig) -> str | None:
     p = Path(c.path)
+    if c.kind in (*_CAMERA_FILES, "synthetic") and (why := _unreadable(p)):
+        return why
     if c.kind in ("video", "mcap") and not p.is_file():
         return f"{_CAMERA_FILES[c.kind]} not found: {p}"
     if c.kind == "images":
@@ -1042,6 +1063,9 @@ def _check_kind_keys(raw: dict, kind: str, loc: tuple, probs: _Problems) -> None
 def _check_dbc(o: OutputConfig, loc: tuple, probs: _Problems) -> None:
     """The DBC file is there, cantools reads it, and it has the message and the signals."""
     p = Path(o.dbc)
+    if why := _unreadable(p):
+        probs.add(loc + ("dbc",), why)
+        return
     if not p.is_file():
         probs.add(loc + ("dbc",), f"DBC file not found: {p}")
         return

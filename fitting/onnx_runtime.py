@@ -115,6 +115,8 @@ class ModelSpec:
 def resolve_model_path(path_or_name: str | Path) -> Path:
     """A shipped model name ("blazepose_full"), an .onnx or a .toml path → the spec's path."""
     p = Path(path_or_name).expanduser()
+    if not p.name:  # "", "." or "/": no file name to look for (with_suffix raised ValueError)
+        raise ModelError(f"model {str(path_or_name)!r}: not a model name or file (a folder)")
     cands = []
     if p.suffix == ".toml":
         cands.append(p)
@@ -123,8 +125,11 @@ def resolve_model_path(path_or_name: str | Path) -> Path:
     else:
         cands += [p.with_suffix(".toml"), MODELS_DIR / f"{p.name}.toml"]
     for c in cands:
-        if c.is_file():
-            return c
+        try:
+            if c.is_file():
+                return c
+        except OSError as e:  # is_file() raises for all but "not there" (a name too long, no permission)
+            raise ModelError(f"model {str(path_or_name)!r}: cannot read {c}: {e.strerror or e}") from e
     raise ModelError(
         f"model {str(path_or_name)!r}: no spec found (looked for {', '.join(map(str, cands))})"
     )

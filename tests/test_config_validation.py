@@ -618,3 +618,34 @@ def test_a_min_parallax_above_the_full_one_is_refused(tmp_path):
     p = write(tmp_path, CAMERA + "[rig]\nfull_parallax_deg = 10.0\nmin_parallax_deg = 12.0\n")
     [(_line, key, msg)] = problems(p)
     assert key == "rig" and "min_parallax_deg (12) is above full_parallax_deg (10)" in msg
+
+
+@pytest.mark.parametrize("value", ["", ".", "/"])
+def test_a_model_path_that_names_a_folder_is_refused_naming_the_key(tmp_path, capsys, value):
+    """pathlib's with_suffix raised ValueError ("has an empty name") out of check-config."""
+    p = write(tmp_path, CAMERA + f'[model]\npath = "{value}"\n')
+    rc, out = check_config(capsys, p)
+    assert rc == 1 and f"{p}:5: model.path: " in out and "not a model name or file" in out, out
+
+
+@pytest.mark.parametrize("section, key", [("model", "path"), ("fitting", "body"), ("cameras", "path")])
+def test_a_file_name_too_long_for_the_system_is_refused_naming_the_key(tmp_path, capsys, section, key):
+    """Path.is_file() returns False only for a file that is not there; ENAMETOOLONG (and
+    EACCES) raised OSError out of check-config and run."""
+    long = "y" * 300 + ".npz"
+    if section == "cameras":
+        text = f'[[cameras]]\nname = "cam0"\nkind = "synthetic"\npath = "{long}"\n'
+    else:
+        text = CAMERA + f'[{section}]\n{key} = "{long}"\n'
+    p = write(tmp_path, text)
+    rc, out = check_config(capsys, p)
+    dotted = "cameras[0].path" if section == "cameras" else f"{section}.{key}"
+    assert rc == 1 and f": {dotted}: " in out and "File name too long" in out, out
+
+
+def test_a_dbc_file_name_too_long_is_refused_naming_the_key(tmp_path, capsys):
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "dbc"\nport = "vcan0"\ninterface = "virtual"\n'
+              f'dbc = "{"d" * 300}.dbc"\nmessage = "JointCmd"\n'
+              + channel(unit="deg", lo=-10.0, hi=10.0, extra='signal = "S0"\n'))
+    rc, out = check_config(capsys, p)
+    assert rc == 1 and ": outputs[0].dbc: " in out and "File name too long" in out, out
