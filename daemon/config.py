@@ -29,6 +29,15 @@ class Section(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
 
+    @field_validator("*")
+    @classmethod
+    def _no_nul(cls, v):
+        # no name, path, port, host or token has one (TOML spells it "\u0000"): a path or
+        # port with one made check-config and run end in a traceback (ValueError: embedded null byte)
+        if any(isinstance(s, str) and "\0" in s for s in (v if isinstance(v, list | tuple) else (v,))):
+            raise ValueError("a NUL character (\\u0000) is not allowed here")
+        return v
+
 
 # --------------------------------------------------------------------- cameras
 CameraKind = Literal["v4l2", "oak", "video", "images", "mcap", "synthetic", "fake"]

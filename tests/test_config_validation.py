@@ -649,3 +649,15 @@ def test_a_dbc_file_name_too_long_is_refused_naming_the_key(tmp_path, capsys):
               + channel(unit="deg", lo=-10.0, hi=10.0, extra='signal = "S0"\n'))
     rc, out = check_config(capsys, p)
     assert rc == 1 and ": outputs[0].dbc: " in out and "File name too long" in out, out
+
+
+@pytest.mark.parametrize("text, key", [
+    ('[[outputs]]\nkind = "maestro"\nport = "/dev/tty\\u0000USB0"\n' + channel(), "outputs[0].port"),
+    ('[[outputs]]\nkind = "bvh"\npath = "a\\u0000.bvh"\n', "outputs[0].path"),
+    ('[model]\nproviders = ["CPU\\u0000"]\n', "model.providers"),
+])
+def test_a_nul_character_in_a_string_is_refused_naming_the_key(tmp_path, capsys, text, key):
+    """A port or file path with a NUL ended check-config in "ValueError: embedded null byte"
+    (Path.resolve()); no name, path, host or token can hold one."""
+    rc, out = check_config(capsys, write(tmp_path, CAMERA + text))
+    assert rc == 1 and f": {key}: a NUL character" in out, out
