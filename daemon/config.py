@@ -1120,6 +1120,10 @@ def load_config(path: str | Path | None = None, *, check_files: bool = False, ow
         text = p.read_text(encoding="utf-8")
     except OSError as e:
         raise ConfigError(f"{p}: cannot read config: {e.strerror or e}") from e
+    except UnicodeDecodeError as e:  # TOML is UTF-8 (a Latin-1 file ended in a traceback)
+        line = p.read_bytes()[:e.start].count(b"\n") + 1
+        raise ConfigError(f"{p}: not valid TOML", [(str(p), line, "", f"not UTF-8 text (byte 0x{e.object[e.start]:02x} "
+                                                   "at this line): save the file as UTF-8")]) from e
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:

@@ -661,3 +661,11 @@ def test_a_nul_character_in_a_string_is_refused_naming_the_key(tmp_path, capsys,
     (Path.resolve()); no name, path, host or token can hold one."""
     rc, out = check_config(capsys, write(tmp_path, CAMERA + text))
     assert rc == 1 and f": {key}: a NUL character" in out, out
+
+
+def test_a_config_that_is_not_utf8_is_refused_naming_its_line(tmp_path, capsys):
+    p = tmp_path / "c.toml"
+    p.write_bytes(CAMERA.encode() + b'[daemon]\nlog_level = "caf\xe9"\n')
+    rc, out = check_config(capsys, p)
+    assert rc == 1 and f"{p}:5: <root>: not UTF-8 text (byte 0xe9" in out, out
+    assert cli_main(["run", "-c", str(p)]) == 2  # refused at start-up as a ConfigError, no traceback
