@@ -308,7 +308,7 @@ class OutputConfig(Section):
         900.0, ge=0, description="amass: a take spanning this many seconds of pose time is closed (its npz "
         "written) and the poses go on in the next take name; writing an npz holds ~2 KB a frame (900 s at 60 fps: "
         f"~110 MB); 0 = one take until stop or reload (a day at 60 fps: ~10 GB); else at least {MIN_TAKE_S:g}")
-    rate_hz: float = Field(100.0, gt=0, le=1000, description="hardware sinks: command rate")
+    rate_hz: float = Field(100.0, ge=1, le=1000, description="hardware sinks: command rate (at least 1 Hz: the watchdog and the ease to neutral act between commands)")
     queue: int = Field(4, ge=1, le=1024, description="bounded queue length (drop oldest)")
     hold_s: float = Field(0.5, ge=0, le=10, description="on tracking loss hold this long, then ease to neutral")
     watchdog_s: float = Field(0.3, gt=0, le=2, description="no fresh pose for this long → as on loss")

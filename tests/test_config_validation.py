@@ -669,3 +669,13 @@ def test_a_config_that_is_not_utf8_is_refused_naming_its_line(tmp_path, capsys):
     rc, out = check_config(capsys, p)
     assert rc == 1 and f"{p}:5: <root>: not UTF-8 text (byte 0xe9" in out, out
     assert cli_main(["run", "-c", str(p)]) == 2  # refused at start-up as a ConfigError, no traceback
+
+
+def test_a_hardware_command_rate_below_one_hz_is_refused(tmp_path):
+    """rate_hz = 1e-300 loaded, and the sink's thread died on its first sleep (OverflowError)
+    after one command: no watchdog, no ease to neutral after that."""
+    p = write(tmp_path, CAMERA + '[[outputs]]\nkind = "maestro"\nport = "loop://"\nrate_hz = 1e-300\n' + channel())
+    assert [(k, m.split(" (")[0]) for _l, k, m in problems(p)] == [
+        ("outputs[0].rate_hz", "Input should be greater than or equal to 1")]
+    assert load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "maestro"\nport = "loop://"\nrate_hz = 1.0\n'
+                             + channel())).outputs[0].rate_hz == 1.0
