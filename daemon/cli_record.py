@@ -24,11 +24,14 @@ log = logging.getLogger("mocapd.record")
 
 
 def add_arguments(p) -> None:
+    from mocapd.calibration.cli import number_arg
+
     p.add_argument("-c", "--config", help="config TOML (default: the shipped default)")
     p.add_argument("-o", "--out", help="output .mcap (default: <recording.dir>/<date-time>.mcap)")
     p.add_argument("--camera", action="append", help="record only this camera (repeatable)")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--frames", type=int, help="stop after this many frames per camera")
+    # (a plain float took --duration nan, which never stops; 0, -1 and --frames 0 recorded a frame)
+    p.add_argument("--duration", type=number_arg(), help="stop after this many seconds")
+    p.add_argument("--frames", type=number_arg(int, 1, low_inclusive=True), help="stop after this many frames per camera")
     p.add_argument("--no-calibration", action="store_true", help="do not write the rig calibration")
 
 
@@ -135,6 +138,8 @@ def main(args) -> int:
     cfg = load_config(args.config, check_files=True)  # it opens the cameras and writes recording.dir
     if args.out:
         out = Path(args.out)
+        if args.config and out.expanduser().resolve() == Path(args.config).expanduser().resolve():
+            raise ConfigError(f"--out {out}: is the config file (it would be overwritten by the recording)")
     else:
         folder = cfg.resolve_path(cfg.recording.dir)
         out = folder / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"

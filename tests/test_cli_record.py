@@ -114,3 +114,24 @@ def test_relative_camera_paths_resolve_against_the_config(tmp_path, monkeypatch)
     out = tmp_path / "again.mcap"
     assert cli_main(["record", "-c", str(sub / "replay.toml"), "-o", str(out), "--camera", "left"]) == 0
     assert len(read_recording(out).frames["left"]) == 3
+
+
+@pytest.mark.parametrize("args, err", [
+    (["--duration", "nan"], "argument --duration: must be a number > 0, got 'nan'"),  # never stopped
+    (["--duration", "-1"], "argument --duration: must be a number > 0, got '-1'"),
+    (["--frames", "0"], "argument --frames: must be an integer >= 1, got '0'"),  # recorded one frame
+])
+def test_a_duration_or_frame_count_that_cannot_stop_a_recording_is_a_usage_error(tmp_path, capsys, args, err):
+    cfg = write_config(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        cli_main(["record", "-c", str(cfg), "-o", str(tmp_path / "d.mcap"), *args])
+    assert e.value.code == 2 and err in capsys.readouterr().err
+    assert not (tmp_path / "d.mcap").exists()
+
+
+def test_the_output_may_not_be_the_config_file(tmp_path, capsys):
+    """-o naming the config itself overwrote the config with the recording."""
+    cfg = write_config(tmp_path)
+    before = cfg.read_text()
+    assert cli_main(["record", "-c", str(cfg), "-o", str(cfg), "--frames", "2"]) == 2
+    assert "is the config file" in capsys.readouterr().err and cfg.read_text() == before
