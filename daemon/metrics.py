@@ -13,6 +13,7 @@ reload (the service hands each new pipeline the one it replaces). :func:`serve` 
 from __future__ import annotations
 
 import collections
+import http.client
 import threading
 import time
 import urllib.request
@@ -251,9 +252,16 @@ def scrape(url: str, timeout: float = 2.0) -> dict[str, list[tuple[dict, float]]
     try:
         with urllib.request.urlopen(url, timeout=timeout) as r:
             text = r.read().decode("utf-8")
-    except OSError as e:
+    except (OSError, http.client.HTTPException) as e:  # (HTTPException: a bad port, a server that is not HTTP)
         raise MocapError(f"cannot reach the daemon's metrics at {url}: {e}") from e
-    return parse_exposition(text)
+    except ValueError as e:  # urllib's "unknown url type: ''" (an empty URL), "Invalid IPv6 URL"
+        if isinstance(e, UnicodeDecodeError):
+            raise MocapError(f"{url} did not answer with metrics (not UTF-8 text)") from e
+        raise MocapError(f"{url!r} is not a metrics URL such as http://127.0.0.1:9478/metrics ({e})") from e
+    try:
+        return parse_exposition(text)
+    except ValueError as e:  # another server there (the preview page, a web server): HTML is no exposition
+        raise MocapError(f"{url} did not answer with Prometheus metrics ({e})") from e
 
 
 def parse_exposition(text: str) -> dict[str, list[tuple[dict, float]]]:

@@ -261,6 +261,25 @@ def test_status_exits_2_when_no_daemon_answers(capsys):
     assert "cannot reach the daemon's metrics" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("url, want", [
+    ("", "is not a metrics URL"),  # urllib's ValueError ("unknown url type") was a traceback
+    ("http://[::1", "is not a metrics URL"),
+    ("http://127.0.0.1:abc/metrics", "cannot reach the daemon's metrics"),  # http.client.InvalidURL
+])
+def test_status_with_a_url_that_is_not_one_is_a_clear_error(capsys, url, want):
+    assert cli_main(["status", "--url", url]) == 2
+    assert want in capsys.readouterr().err
+
+
+def test_status_pointed_at_a_server_that_does_not_serve_metrics_is_a_clear_error(tmp_path, capsys):
+    """--url at another page (the preview's port, say): the exposition parser's ValueError
+    was a traceback."""
+    page = tmp_path / "index.html"
+    page.write_text("<html><body>mocapd preview</body></html>\n")
+    assert cli_main(["status", "--url", page.as_uri()]) == 2
+    assert "did not answer with Prometheus metrics" in capsys.readouterr().err
+
+
 # ------------------------------------------------------------------ metrics
 def _exposition(m) -> str:
     from prometheus_client import generate_latest
