@@ -474,9 +474,11 @@ def _check_not_a_file_output(cfg, outs: dict) -> None:
 
 
 def main(args) -> int:
-    check_output_path(args.out_poses, "--out-poses", args.inputs)
+    # the config and the calibration are inputs too (--out-poses naming the config overwrote it)
+    inputs = [*args.inputs, *(f for f in (args.config, args.calib) if f)]
+    check_output_path(args.out_poses, "--out-poses", inputs)
     if args.out_recording:
-        check_output_path(args.out_recording, "--out-recording", args.inputs)
+        check_output_path(args.out_recording, "--out-recording", inputs)
         if Path(args.out_recording).expanduser().resolve() == Path(args.out_poses).expanduser().resolve():
             raise ConfigError("--out-recording and --out-poses name the same file")
     if args.max_frames is not None and args.max_frames < 1:

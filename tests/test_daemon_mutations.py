@@ -909,3 +909,20 @@ def test_a_realtime_max_frames_cuts_the_sinks_at_the_nth_collected_set():
     assert b.admit(100)  # not known yet which set is the last
     assert [b.take(s) for s in (2, 5, 9)] == [True, True, True] and b.full
     assert not b.take(11) and not b.admit(10) and b.admit(9)
+
+
+def test_replay_outputs_must_not_be_its_config_or_calibration(tmp_path, capsys):
+    """--out-poses / --out-recording naming the -c config or the --calib file overwrote it
+    (only the recordings and videos counted as inputs)."""
+    from mocapd.daemon.cli import main as cli_main
+
+    (tmp_path / "a.mp4").write_bytes(b"")
+    cfg, calib = tmp_path / "c.toml", tmp_path / "calib.toml"
+    cfg.write_text("[fitting]\niters = 1\n")
+    calib.write_text("")
+    for flag, target in (("--out-poses", cfg), ("--out-poses", calib), ("--out-recording", cfg)):
+        outs = ["--out-poses", str(target)] if flag == "--out-poses" else ["--out-poses", str(tmp_path / "p.npz"),
+                                                                           flag, str(target)]
+        assert cli_main(["replay", str(tmp_path / "a.mp4"), "-c", str(cfg), "--calib", str(calib), *outs]) == 2
+        assert f"{flag} {target}: is one of the inputs" in capsys.readouterr().err
+    assert cfg.read_text() == "[fitting]\niters = 1\n" and calib.read_text() == ""
