@@ -471,3 +471,18 @@ def test_out_poses_are_continuous_through_pi(tmp_path):
     root = z["poses"][:, :3]
     np.testing.assert_allclose(rotvec_to_rotmat(root), rotvec_to_rotmat(th[:, 0]), atol=0.2)
     assert np.linalg.norm(np.diff(root, axis=0), axis=1).max() < 0.3
+
+
+def test_the_output_may_not_be_the_input(tmp_path, body_file, capsys):
+    """--out naming the input (or the --config / --body file) overwrote it with the fit."""
+    _, _, _, kp = _seq(4)
+    inp = tmp_path / "kp.npz"
+    np.savez(inp, kp3d=kp, conf=np.ones((4, 26)))
+    before = inp.read_bytes()
+    assert _fit(inp, inp, body_file) == 2
+    _one_error_line(capsys, "--out", "is the input")
+    assert inp.read_bytes() == before
+    cfg = tmp_path / "fit.toml.npz"  # (--out gets .npz appended: a config of that name is the one it hits)
+    cfg.write_text("[fitting]\niters = 1\n")
+    assert main(["fit", str(inp), "--out", str(cfg), "--body", str(body_file), "--config", str(cfg)]) == 2
+    _one_error_line(capsys, "is the --config file")
