@@ -51,9 +51,9 @@ class CameraConfig(Section):
     device: str | int | None = Field(None, description="v4l2: index or /dev/v4l/by-id path; oak: MXID, IP (PoE) or USB port name as depthai lists it (e.g. 1.3)")
     path: str | None = Field(None, description='video file, image folder or MCAP file; synthetic: body model ("open", "toy" or a file; default open)')
     topic: str | None = Field(None, description="mcap: image topic to replay (default /<name>/image)")
-    width: int = Field(1280, gt=0, description="requested width, pixels")
-    height: int = Field(720, gt=0, description="requested height, pixels")
-    fps: float = Field(30.0, gt=0, description="requested frame rate")
+    width: int = Field(1280, gt=0, le=16384, description="requested width, pixels")
+    height: int = Field(720, gt=0, le=16384, description="requested height, pixels")
+    fps: float = Field(30.0, ge=0.01, description="requested frame rate")
     fourcc: str = Field("MJPG", min_length=4, max_length=4, description="v4l2 pixel format")
     hfov_deg: float = Field(70.0, gt=1, lt=179, description="horizontal FOV used when no calibration is given")
     realtime: bool = Field(True, description="files: replay at recorded timing (false = as fast as possible)")
@@ -62,9 +62,9 @@ class CameraConfig(Section):
     read_timeout_s: float = Field(1.0, gt=0, description="a read that waits longer counts as a failure")
     open_timeout_s: float = Field(5.0, gt=0, description="bounded wait for the device to open")
     reconnect_max_s: float = Field(5.0, gt=0, description="cap of the reconnect back-off")
-    seed: int = Field(0, description="synthetic / fake: motion seed")
+    seed: int = Field(0, ge=0, description="synthetic / fake: motion seed")
     orbit_deg: float = Field(0.0, description="synthetic without calibration: camera azimuth around the subject (0 = in front)")
-    distance_m: float = Field(3.5, gt=0.3, description="synthetic without calibration: camera distance from the subject")
+    distance_m: float = Field(3.5, gt=0.3, lt=1000, description="synthetic without calibration: camera distance from the subject")
     rotate: Literal[0, 90, 180, 270] = Field(0, description="rotate frames clockwise by this many degrees")
 
 
@@ -94,9 +94,9 @@ class ModelConfig(Section):
         ["CUDAExecutionProvider", "CPUExecutionProvider"],
         description="ONNX Runtime providers, in order of preference (ones this build lacks are skipped)",
     )
-    intra_op_threads: int = Field(1, ge=0, description="ONNX Runtime intra-op threads (0 = runtime default)")
-    inter_op_threads: int = Field(1, ge=0, description="ONNX Runtime inter-op threads (0 = runtime default)")
-    warmup_runs: int = Field(2, ge=0, description="inferences run at start-up before the first frame")
+    intra_op_threads: int = Field(1, ge=0, le=1024, description="ONNX Runtime intra-op threads (0 = runtime default)")
+    inter_op_threads: int = Field(1, ge=0, le=1024, description="ONNX Runtime inter-op threads (0 = runtime default)")
+    warmup_runs: int = Field(2, ge=0, le=100, description="inferences run at start-up before the first frame")
     detector: Literal["blazepose", "hog", "none"] = Field("blazepose", description="person detector on start and loss")
     min_presence: float = Field(0.5, ge=0, le=1, description="pose-presence score below this counts as lost")
     min_keypoint_conf: float = Field(0.3, ge=0, le=1, description="keypoints below this confidence are dropped (conf 0)")
@@ -305,9 +305,9 @@ class OutputConfig(Section):
     fps: float | None = Field(None, gt=0, description="file sinks: frame rate written (default: from timestamps)")
     gender: Literal["neutral", "male", "female"] = Field("neutral", description="amass: gender field")
     max_take_s: float = Field(
-        900.0, ge=0, description="amass: a take spanning this many seconds of pose time is closed (its npz "
+        900.0, ge=0, le=86400, description="amass: a take spanning this many seconds of pose time is closed (its npz "
         "written) and the poses go on in the next take name; writing an npz holds ~2 KB a frame (900 s at 60 fps: "
-        f"~110 MB); 0 = one take until stop or reload (a day at 60 fps: ~10 GB); else at least {MIN_TAKE_S:g}")
+        f"~110 MB); 0 = one take until stop or reload (a day at 60 fps: ~10 GB); else {MIN_TAKE_S:g} to 86400 (a day)")
     rate_hz: float = Field(100.0, ge=1, le=1000, description="hardware sinks: command rate (at least 1 Hz: the watchdog and the ease to neutral act between commands)")
     queue: int = Field(4, ge=1, le=1024, description="bounded queue length (drop oldest)")
     hold_s: float = Field(0.5, ge=0, le=10, description="on tracking loss hold this long, then ease to neutral")
@@ -469,7 +469,7 @@ class PreviewConfig(Section):
     enabled: bool = Field(True, description="serve the preview page")
     host: str = Field("127.0.0.1", description="bind address")
     port: int = Field(8478, ge=0, lt=65536, description="TCP port (0 = any free port)")
-    jpeg_fps: float = Field(10.0, gt=0, description="camera frames sent to the page per second")
+    jpeg_fps: float = Field(10.0, ge=0.01, description="camera frames sent to the page per second")
     jpeg_width: int = Field(640, gt=0, description="frames are scaled to this width for the page")
     origins: list[str] = Field(default_factory=list, description='more page origins the feed accepts, e.g. "http://localhost:9000" for an SSH tunnel (the page\'s own names and, bound to every interface, the machine\'s addresses are always accepted)')
 
@@ -488,7 +488,7 @@ class DaemonConfig(Section):
     """Service behaviour."""
 
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="log level")
-    shutdown_timeout_s: float = Field(5.0, gt=0, description="SIGTERM: finish within this")
+    shutdown_timeout_s: float = Field(5.0, gt=0, le=3600, description="SIGTERM: finish within this")
     status_interval_s: float = Field(2.0, gt=0, description="sd_notify STATUS= period")
 
 

@@ -679,3 +679,35 @@ def test_a_hardware_command_rate_below_one_hz_is_refused(tmp_path):
         ("outputs[0].rate_hz", "Input should be greater than or equal to 1")]
     assert load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "maestro"\nport = "loop://"\nrate_hz = 1.0\n'
                              + channel())).outputs[0].rate_hz == 1.0
+
+
+@pytest.mark.parametrize("section, key, value, crash", [
+    ("daemon", "shutdown_timeout_s", "1e308", "SIGTERM: OverflowError before the sinks went to their safe state"),
+    ("model", "intra_op_threads", "9223372036854775807", "ONNX Runtime TypeError: the pipeline did not build"),
+    ("model", "inter_op_threads", "9223372036854775807", "as intra_op_threads"),
+    ("model", "warmup_runs", "9223372036854775807", "start-up never finished"),
+    ("cameras", "width", "9223372036854775807", "every open failed: Maximum allowed dimension exceeded"),
+    ("cameras", "height", "100000", "as width"),
+    ("cameras", "fps", "1e-300", "synthetic: every read failed: cannot convert float infinity to integer"),
+    ("cameras", "seed", "-1", "synthetic: every read failed: expected non-negative integer"),
+    ("cameras", "distance_m", "1e308", "synthetic: every open failed: look_at: view direction is parallel to up"),
+    ("preview", "jpeg_fps", "1e-300", "the preview's encoder thread died: OverflowError"),
+])
+def test_finite_values_that_overflowed_at_run_time_are_refused(tmp_path, section, key, value, crash):
+    """check-config said ok to these; mocapd run then failed as ``crash`` says."""
+    if section == "cameras":
+        text = f'[[cameras]]\nname = "cam0"\nkind = "synthetic"\npath = "toy"\n{key} = {value}\n'
+        want = (5, f"cameras[0].{key}")
+    else:
+        text = f"{CAMERA}[{section}]\n{key} = {value}\n"
+        want = (5, f"{section}.{key}")
+    assert [(line, k) for line, k, _ in problems(write(tmp_path, text))] == [want]
+
+
+def test_an_amass_take_longer_than_a_day_is_refused(tmp_path):
+    """max_take_s = 1e308 loaded; the sink's start raised OverflowError (cannot convert float
+    infinity to integer) and the pipeline did not build. 0 stays: one take until stop."""
+    amass = CAMERA + '[[outputs]]\nkind = "amass"\npath = "a.npz"\nmax_take_s = {}\n'
+    assert [k for _l, k, _m in problems(write(tmp_path, amass.format("1e308")))] == ["outputs[0].max_take_s"]
+    assert load_config(write(tmp_path, amass.format("86400.0"))).outputs[0].max_take_s == 86400.0
+    assert load_config(write(tmp_path, amass.format("0.0"))).outputs[0].max_take_s == 0.0
