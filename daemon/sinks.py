@@ -276,6 +276,8 @@ class HardwareSink(Sink):
         self._next_input_poll = 0.0
         self._estop_tried = -1  # the latch generation an immediate safe-off connection was tried for
         self.last_command: np.ndarray | None = None
+        self._fault_since: float | None = None  # first tick of a run of failing ticks
+        self._faults_logged: set[tuple[str, type]] = set()
         b = driver.budget()
         self.budget = b
         if not b.fits:
@@ -345,9 +347,12 @@ class HardwareSink(Sink):
     def _tick(self, now: float) -> None:
         pose = self._pop_latest()
         if pose is not None:
-            cmds = self.retarget.commands(pose.pose_aa) if pose.is_finite() else np.full(len(self.retarget), np.nan)
-            self.safety.update(cmds, pose.tracking, now)
-            self.processed += 1
+            try:
+                cmds = self.retarget.commands(pose.pose_aa) if pose.is_finite() else np.full(len(self.retarget), np.nan)
+                self.safety.update(cmds, pose.tracking, now)
+                self.processed += 1
+            except Exception as e:  # a fault on one pose costs that pose: the safety layer sees no
+                self._fault_logged_once(e, "a pose failed")  # fresh one (its watchdog acts)
         # a latch cleared while this sink is in its e-stop (safe-off sent, or the last step said
         # estop): the input is read now, before anything (enable, a command) can reach the device,
         # not up to 50 ms later
@@ -392,10 +397,43 @@ class HardwareSink(Sink):
         except (SafetyError, ValueError, OverflowError) as e:  # validated at build; refuse and report
             self._error(e)
 
+    def _fault_logged_once(self, e: Exception, what: str) -> None:
+        self._error(e)
+        if (what, type(e)) not in self._faults_logged:  # once per kind of fault: no log flood
+            self._faults_logged.add((what, type(e)))
+            log.exception("output %s: %s (%s); going on", self.name, what, e)
+
+    def _tick_fault(self, e: Exception, now: float) -> None:
+        """A tick that raised what no step expects (a bug, a value a library refuses): counted
+        and logged once per kind; the sink ticks on. Ticks that keep failing for the watchdog's
+        time trip the e-stop latch and send the safe-off: a sink that cannot compute its
+        commands must not leave the actuators on their last one (its thread had ended, with no
+        watchdog, no ease to neutral and no safe-off)."""
+        self._fault_logged_once(e, "a tick failed")
+        if self._fault_since is None:
+            self._fault_since = now
+        if now - self._fault_since < self.cfg.watchdog_s or self.latch.tripped:
+            return
+        self.latch.trip(f"output {self.name}: internal fault: {type(e).__name__}: {e}")
+        log.error("output %s: ticks failing for %.2f s: e-stop latched, actuators off", self.name,
+                  now - self._fault_since)  # fmt: skip
+        if self.connected and not self._off_applied:
+            try:
+                self.driver.safe_off()
+                self._off_applied = True
+                self.safe_offs += 1
+            except Exception as e2:  # noqa: BLE001 - reported; the latch holds whatever happens
+                self._error(e2)
+
     def _run(self) -> None:
         next_t = self.clock()
         while not self._stop.is_set():
-            self._tick(self.clock())
+            now = self.clock()
+            try:
+                self._tick(now)
+                self._fault_since = None
+            except Exception as e:  # never the end of the sink's thread: see _tick_fault
+                self._tick_fault(e, now)
             next_t += self.period
             delay = next_t - self.clock()
             if delay < -self.period:  # fell behind (stall): do not burst to catch up

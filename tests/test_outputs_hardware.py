@@ -168,6 +168,58 @@ def test_maestro_estop_stops_pulses_and_latches():
     assert s.stats()["estop"] is False and s.safe_offs == 1
 
 
+def test_a_tick_that_keeps_failing_latches_the_estop_and_turns_the_actuators_off(caplog):
+    """A fault no step expects had ended the hardware sink's thread: no watchdog, no ease to
+    neutral, the servos left on their last command. The sink ticks on. A fault in the
+    retargeting costs its pose only (the safety layer's watchdog then sees no fresh pose and
+    eases to neutral); ticks that fail throughout (here the safety step) for the watchdog's time
+    trip the e-stop latch and send the safe-off (Maestro: target 0, no pulses)."""
+    import logging
+
+    s = hw_sink("maestro", 3, ramp_s=0.1, watchdog_s=0.3, hold_s=0.2)
+    real_cmd, real_step = s.retarget.commands, s.safety.step
+    broken = {"retarget": False, "step": False}
+
+    def commands(aa):
+        if broken["retarget"]:
+            raise TypeError("retarget bug")
+        return real_cmd(aa)
+
+    def step(now):
+        if broken["step"]:
+            raise TypeError("safety bug")
+        return real_step(now)
+
+    s.retarget.commands, s.safety.step = commands, step
+
+    def feed(cond, limit_s):
+        t_end = time.monotonic() + limit_s
+        while not cond() and time.monotonic() < t_end:
+            s.submit(make_pose(np.full((24, 3), 0.3)))
+            time.sleep(0.01)
+        return cond()
+
+    s.start()
+    try:
+        assert feed(lambda: s.safety.state == "tracking", 3.0) and not s.latch.tripped
+        broken["retarget"] = True
+        with caplog.at_level(logging.ERROR):
+            assert feed(lambda: s.safety.state == "neutral", 3.0)  # the watchdog's way, still ticking
+            assert not s.latch.tripped and s.stats()["running"] and s.stats()["errors"] > 0
+            drain(s)
+            broken["step"] = True
+            assert feed(lambda: s.latch.tripped, 3.0)
+        st = s.stats()
+        assert "internal fault: TypeError: safety bug" in s.latch.reason
+        assert st["running"] and s.safe_offs == 1, st
+        frames = decode_compact(drain(s))
+        assert frames and set(frames[-1].values()) == {0.0}  # the safe-off went out
+        msgs = [r.getMessage() for r in caplog.records]
+        assert sum("a pose failed" in m for m in msgs) == 1 and sum("a tick failed" in m for m in msgs) == 1
+    finally:
+        s.stop(1.0)
+
+
 def test_estop_input_file_latches(tmp_path):
     stop_file = tmp_path / "ESTOP"
     s = hw_sink("maestro", 2, estop_input=str(stop_file))
