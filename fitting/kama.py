@@ -776,7 +776,9 @@ def _hinge_prep(dr, Gp, L, d2, r, s_lo, s_hi, T):
     and rest child bones d2, r; all unnormalised) into T (3, 3): T[0] the unit rest bone u,
     T[1] the observed child bone in the swing-only frame (Gp L)^T d2 (unit), T[2] the unit
     rest child bone. -> the hinge twist's blend weight w from the bend's sine u x T[1]."""
-    nu = np.sqrt(dr[0] ** 2 + dr[1] ** 2 + dr[2] ** 2)
+    # (a body model whose rest keypoints of a bone coincide has dr = 0: numba raised
+    # ZeroDivisionError out of the fit)
+    nu = max(np.sqrt(dr[0] ** 2 + dr[1] ** 2 + dr[2] ** 2), 1e-18)
     nd = max(np.sqrt(d2[0] ** 2 + d2[1] ** 2 + d2[2] ** 2), 1e-18)
     nr = max(np.sqrt(r[0] ** 2 + r[1] ** 2 + r[2] ** 2), 1e-18)
     for c in range(3):

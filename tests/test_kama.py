@@ -242,3 +242,22 @@ def test_kama_with_degenerate_rigid_sets_turns_with_the_world(toy):
             np.testing.assert_allclose(b.pose_aa[1:], a.pose_aa[1:], atol=1e-7, err_msg=name)
             r = k.call_reference(X, c)
             np.testing.assert_allclose(a.pose_aa, r.pose_aa, atol=1e-9, err_msg=name)
+
+
+def test_a_body_whose_rest_bone_has_no_length_fits_finite(toy):
+    """A body model whose thigh's two rest keypoints coincide (the knee's regressor row the
+    hip's): the hinge twist's rest bone has no direction. KAMA gives a finite pose, fused
+    and reference alike (numba's float division raised ZeroDivisionError out of the fit)."""
+    from mocapd.fitting.body_model import BodyModel
+
+    a = toy.to_arrays()
+    kreg = a["kp_regressor"].copy()
+    kreg[H["l_knee"]] = kreg[H["l_hip"]]
+    body = BodyModel(a["v_template"], a["shapedirs"], a["J_regressor"], a["weights"],
+                     a["parents"], a["faces"], kreg, name="flat-thigh")  # fmt: skip
+    th = np.zeros((24, 3))
+    th[[J["l_knee"], J["r_knee"]], 0] = 0.8  # bent knees: the hinge twist is used
+    X = toy.keypoints(th.reshape(1, 72), None, [0.0, 0.0, 3.0])[0]
+    k = Kama(body)
+    for r in (k(X, np.ones(26)), k.call_reference(X, np.ones(26))):
+        assert np.isfinite(r.pose_aa).all() and np.isfinite(r.trans).all() and np.isfinite(r.scale)
