@@ -358,11 +358,7 @@ class StreamingFitter:
         t0 = time.perf_counter()
         X, conf = sanitize(kp.xyz_m, kp.conf, self.cfg.min_conf)
         if np.count_nonzero(conf) < MIN_KEYPOINTS:
-            self._lost = True
-            st = self._prev or FitState(
-                np.zeros((N_JOINTS, 3)), self._betas.copy(), 1.0, np.zeros(3)
-            )
-            return self._pose(kp, st, "lost", {"fit": (time.perf_counter() - t0) * 1e3})
+            return self._lose(kp, t0)
         # (no L2D weight: the views would not be used)
         views = views_for(kp, cameras, min_conf=self.cfg.min_conf) if self.cfg.w_2d > 0 else []
         timings: dict = {}
@@ -412,15 +408,32 @@ class StreamingFitter:
         if not (finite and np.isfinite(st.scale)):
             log.warning("refinement diverged (non-finite); using KAMA's solution")
             st, fk = self._kama(X, conf, timings), None
+        st_w, fk_w = st, fk
+        if qs is not None:
+            st_w, fk_w = self._from_frame(st, fk, qs, Q, start.theta[0])
+        timings["fit"] = (time.perf_counter() - t0) * 1e3
+        pose = self._pose(kp, st_w, tracking, timings, fk_w)
+        if not (pose.is_finite() and np.isfinite(pose.keypoints_m).all()
+                and np.isfinite(pose.joints_m).all()):  # fmt: skip
+            # keypoints near the end of float64's range (|x| ~ 1e308, a "missing" sentinel):
+            # turning them into the body's axes overflowed, KAMA's fallback too. Nothing of
+            # the frame is kept (a NaN warm start or shape would poison every later frame).
+            big = np.max(np.abs(kp.xyz_m), where=(conf > 0)[:, None], initial=0.0)
+            log.warning("fit non-finite (keypoints up to %.3g m from the origin); frame lost", big)
+            return self._lose(kp, t0)
         self._lost = False
         self._update_shape(st, fd)
         self._prev_q = None
         if qs is not None:
             self._prev_q = (qs, st, Q)  # the solution in the axes it was fitted in
-            st, fk = self._from_frame(st, fk, qs, Q, start.theta[0])
-        self._prev = st
-        timings["fit"] = (time.perf_counter() - t0) * 1e3
-        return self._pose(kp, st, tracking, timings, fk)
+        self._prev = st_w
+        return pose
+
+    def _lose(self, kp: Keypoints3D, t0: float) -> BodyPose:
+        """The frame is lost: the previous pose held (the rest pose before any)."""
+        self._lost = True
+        st = self._prev or FitState(np.zeros((N_JOINTS, 3)), self._betas.copy(), 1.0, np.zeros(3))
+        return self._pose(kp, st, "lost", {"fit": (time.perf_counter() - t0) * 1e3})
 
     def _j0(self, betas) -> np.ndarray:
         """The model's rest pelvis for ``betas`` (the root's pivot)."""

@@ -438,3 +438,24 @@ def test_the_one_rotation_helpers_match_the_batched_ones():
             rt.quat_multiply(rt.rotvec_to_quat(a), rt.rotvec_to_quat(b)))), np.pi), atol=1e-12)  # fmt: skip
         ref = -a * 1.1
         np.testing.assert_allclose(S._rotvec_nearest(ab, ref), rt.rotvec_nearest(ab, ref), atol=1e-12)
+
+
+def test_keypoints_near_the_end_of_float_range_are_a_lost_frame(toy):
+    """Keypoints at ~1e308 m (finite: a "missing" sentinel some tools write) on a frame fitted
+    from KAMA overflowed in the body's axes: the pose came back with NaN trans and
+    keypoints (BodyPose is always finite), and its NaN warm start and shape were kept.
+    Now the frame is lost (the rest pose before any), and the next ordinary frame fits."""
+    th, trans = _motion(2, seed=2)
+    f = StreamingFitter(toy, FittingConfig(iters=3, solver="lm"))
+    huge = Keypoints3D(timestamp_ns=0, xyz_m=toy.keypoints(th[0], None, trans[0])[0] + 1e308,
+                       conf=np.ones(26), frame="camera:cam0", seq=0)  # fmt: skip
+    with np.errstate(over="ignore", invalid="ignore"):
+        p0 = f.fit(huge)
+    assert p0.is_finite() and np.isfinite(p0.keypoints_m).all() and np.isfinite(p0.joints_m).all()
+    assert p0.tracking == "lost"
+    np.testing.assert_array_equal(p0.pose_aa, 0.0)
+    kp1 = _kp(toy, th[1], trans[1], 1)
+    p1 = f.fit(kp1)
+    assert p1.is_finite() and p1.tracking == "tracking"
+    assert np.isfinite(f.betas).all()
+    assert np.linalg.norm(p1.keypoints_m - kp1.xyz_m, axis=1).mean() < 0.01
