@@ -219,6 +219,8 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
             centre_m = np.array([float(tr.get(k)) for k in ("x", "y", "z")]) / 1000.0
             if not (np.all(np.isfinite(r)) and np.all(np.isfinite(centre_m))):
                 raise ValueError("<transform> values must be finite")
+            if not (np.isfinite(w) and np.isfinite(h)):  # (round() raised out of the loader)
+                raise ValueError(f"image size (<fov_video> or the sensor extent) must be finite, got {w} x {h}")
         except (KeyError, TypeError, ValueError) as e:
             raise ConfigError(f"{p}: camera {name!r}: missing or bad value: {e}") from e
         # r11 r12 r13 are the first column: camera → world rotation.
@@ -259,7 +261,10 @@ def _camera_from_table(key: str, table: Mapping, source: str) -> CameraModel:
         size = table.get("size")
         if size is None:  # no size: assume the principal point is central
             size = (2 * K[0, 2] + 1, 2 * K[1, 2] + 1)
-        size_wh = (round(float(size[0])), round(float(size[1])))
+        w, h = float(size[0]), float(size[1])
+        if not (np.isfinite(w) and np.isfinite(h)):  # (inf: round()'s OverflowError escaped)
+            raise ConfigError(f"{where}: camera {name!r}: size must be finite, got {[w, h]}")
+        size_wh = (round(w), round(h))
         dist = np.array(table.get("distortions", [0.0, 0.0, 0.0, 0.0]), dtype=np.float64).ravel()
         rvec = np.array(table.get("rotation", [0.0, 0.0, 0.0]), dtype=np.float64)
         if rvec.shape == (3, 3):  # some writers store the matrix itself

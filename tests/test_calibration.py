@@ -310,6 +310,24 @@ def test_import_qca_binning_and_bad_focal(tmp_path):
         import_qca(p)
 
 
+def test_a_non_finite_image_size_is_refused_naming_the_camera(tmp_path):
+    """size = [inf, inf] in a TOML, an inf or NaN <fov_video> extent in a Qualisys file: round()
+    raised OverflowError / ValueError out of the loader (a traceback from `mocapd keypoints
+    --camera-calib`, the daemon's start)."""
+    text = dumps_toml(ring_rig(1))
+    for size in ("[ inf, inf ]", "[ nan, 1920 ]"):
+        p = tmp_path / "c.toml"
+        p.write_text(text.replace("[ 1080, 1920 ]", size, 1))
+        with pytest.raises(ConfigError, match=r"c\.toml: \[cam_0\]: camera 'cam01': size must be finite"):
+            load_calibration(p)
+    cams = [c.transform_world(Z_UP_TO_Y_UP.T) for c in ring_rig(1, size=(1088, 1920))]
+    for bad in ("inf", "nan"):
+        p = tmp_path / "rig.qca.txt"
+        p.write_text(_qca_xml(cams).replace('right="1087"', f'right="{bad}"', 1))
+        with pytest.raises(ConfigError, match="camera 'cam01': .*image size .* must be finite"):
+            import_qca(p)
+
+
 def _person(seed=0):
     """Halpe-26 keypoints of a walking person at the rig's centre (y up), legs apart."""
     from mocapd.fitting.toy_body import make_toy_body
