@@ -213,7 +213,12 @@ def _to_plain(obj):
                 col = st.get("col", st.get("coords", (None, None))[1])
                 return sp.coo_matrix((st["data"], (row, col)), shape=shape).toarray()
             cls = sp.csc_matrix if fmt == "csc" else sp.csr_matrix
-            return cls((st["data"], st["indices"], st["indptr"]), shape=shape).toarray()
+            m = cls((st["data"], st["indices"], st["indptr"]), shape=shape)
+            # scipy checks only the index arrays' lengths: an index out of range (a corrupt
+            # file) made toarray() write outside its array (a segfault, or a heap silently
+            # corrupted)
+            m.check_format(full_check=True)
+            return m.toarray()
         except (KeyError, TypeError, ValueError) as e:
             raise ModelError(f"cannot read sparse matrix {obj!r}: {e}") from e
     if isinstance(obj, dict):

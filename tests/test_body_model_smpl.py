@@ -299,3 +299,37 @@ def test_malformed_smpl_pkl_names_the_file(tmp_path, smpl_arrays):
     _write_pkl(path, d)
     with pytest.raises(ModelError, match=r"bad\.pkl: .*kintree_table must be \(2, 24\)"):
         load_body_model(path)
+
+
+_SPARSE_OUT_OF_RANGE = """
+import pickle, sys
+import numpy as np, scipy.sparse as sp
+from mocapd.daemon.errors import ModelError
+from mocapd.fitting import load_body_model
+J = np.zeros((24, 6890))
+J[np.arange(24), 7 * np.arange(24)] = 1.0
+for fmt, off in (("csc", 10**9), ("csc", -10**6), ("csr", 10**9)):
+    m = getattr(sp, fmt + "_matrix")(J)
+    m.indices = (m.indices + off).astype(np.int64)
+    path = sys.argv[1] + f"/bad_{fmt}_{off}.pkl"
+    with open(path, "wb") as f:
+        pickle.dump({"J_regressor": m}, f, protocol=2)
+    try:
+        load_body_model(path)
+    except ModelError as e:
+        assert "bad_" in str(e) and "sparse matrix" in str(e) and "indices must be" in str(e), e
+    else:
+        raise AssertionError("loaded")
+print("ok")
+"""
+
+
+def test_a_sparse_matrix_with_indices_out_of_range_is_refused_not_a_crash(tmp_path):
+    """A pkl's scipy.sparse J_regressor whose row (csc) or column (csr) indices lie outside
+    its shape (a corrupt file): scipy checks only the arrays' lengths, and toarray() wrote
+    outside the dense array: the process died of a segfault. (In a child process.)"""
+    import subprocess
+
+    r = subprocess.run([sys.executable, "-c", _SPARSE_OUT_OF_RANGE, str(tmp_path)],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 0 and r.stdout.strip() == "ok", (r.returncode, r.stderr[-2000:])
