@@ -234,11 +234,16 @@ def read_smpl_pkl(path) -> dict:
     try:
         data = path.read_bytes()
         raw = _RestrictedUnpickler(io.BytesIO(data)).load()
-    except (pickle.UnpicklingError, EOFError, AttributeError, ValueError, TypeError) as e:
+    except (pickle.UnpicklingError, EOFError, AttributeError, ValueError, TypeError,
+            LookupError) as e:  # (LookupError: _codecs.encode with an unknown codec's name)
         raise ModelError(f"{path}: not a readable SMPL pickle ({e})") from e
     if not isinstance(raw, dict):
         raise ModelError(f"{path}: expected a dict of SMPL arrays, got {type(raw).__name__}")
-    return _to_plain(raw)
+    try:
+        return _to_plain(raw)
+    except RecursionError as e:  # a list or chumpy object holding itself, or nested ~1000 deep
+        raise ModelError(f"{path}: not a readable SMPL pickle (its objects nest too deeply or "
+                         "hold themselves)") from e  # fmt: skip
 
 
 def load_smpl_pkl(path) -> BodyModel:

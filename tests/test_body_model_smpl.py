@@ -333,3 +333,20 @@ def test_a_sparse_matrix_with_indices_out_of_range_is_refused_not_a_crash(tmp_pa
     r = subprocess.run([sys.executable, "-c", _SPARSE_OUT_OF_RANGE, str(tmp_path)],
                        capture_output=True, text=True, timeout=120)  # fmt: skip
     assert r.returncode == 0 and r.stdout.strip() == "ok", (r.returncode, r.stderr[-2000:])
+
+
+def test_a_pkl_with_an_unknown_codec_or_objects_that_hold_themselves_is_refused(tmp_path):
+    """_codecs.encode with a codec name no Python has raised LookupError, and a list (or a
+    chumpy object's x) holding itself, or nested thousands deep, RecursionError: tracebacks
+    out of load_body_model instead of a ModelError naming the file."""
+    loop: list = []
+    loop.append(loop)
+    files = {
+        "codec.pkl": b"\x80\x02c_codecs\nencode\nX\x03\x00\x00\x00abcX\x05\x00\x00\x00bogus\x86R.",
+        "loop.pkl": pickle.dumps({"weights": loop}, protocol=2),
+        "deep.pkl": b"\x80\x02}X\x01\x00\x00\x00x" + b"]" * 100000 + b"a" * 99999 + b"s.",
+    }
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(ModelError, match=name.replace(".", r"\.") + ": not a readable SMPL pickle"):
+            load_body_model(tmp_path / name)
