@@ -120,6 +120,8 @@ class BodyModel:
         if self.v_template.ndim != 2 or self.v_template.shape[1] != 3:
             raise ModelError(f"{who}: v_template must be (V, 3), got {self.v_template.shape}")
         V = self.v_template.shape[0]
+        if V == 0:  # (numpy's "cannot reshape array of size 0" from the blend shapes, before)
+            raise ModelError(f"{who}: v_template has no vertices (V = 0)")
         self.shapedirs = _blend_shapes(_dense(shapedirs, f, "shapedirs", who), V, "shapedirs", who)
         if self.shapedirs.shape[2] == 0:
             raise ModelError(f"{who}: shapedirs {self.shapedirs.shape} has no shape components "

@@ -213,6 +213,18 @@ def test_bad_shapedirs_in_constructor(toy, bad):
                   toy.kp_regressor)  # fmt: skip
 
 
+def test_a_model_without_vertices_is_refused_naming_v_template(tmp_path, toy):
+    """V = 0 (every per-vertex array empty): refused as such, not with numpy's "cannot
+    reshape array of size 0" from the blend shapes."""
+    d = toy.to_arrays()
+    d.update(v_template=np.zeros((0, 3)), shapedirs=np.zeros((0, 3, 10)),
+             J_regressor=np.zeros((24, 0)), weights=np.zeros((0, 24)),
+             faces=np.zeros((0, 3), np.int64), kp_regressor=np.zeros((26, 0)))  # fmt: skip
+    np.savez(tmp_path / "empty.npz", **d)
+    with pytest.raises(ModelError, match=r"empty\.npz: body model 'toy': v_template has no vertices"):
+        load_body_model(tmp_path / "empty.npz")
+
+
 def test_global_transforms_reproduce_skinning(toy):
     """vertex = sum_j w_j (R_j s (v - J_j) + T_j) with the returned world transforms."""
     poses, betas = _rand(6, T=2)
