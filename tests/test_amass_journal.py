@@ -313,13 +313,20 @@ def test_recover_goes_on_after_a_bad_file_and_handles_odd_names(tmp_path, capsys
     assert Path(s.stats()["path"]).name == "take[1]-2.npz"
 
 
-def test_a_crash_after_the_npz_is_in_place_does_not_duplicate_it(tmp_path):
+def _take_and_its_journal(tmp_path):
+    """A closed 8-frame take d.npz -> (its writer, its journal's bytes as they were before the
+    close removed it)."""
     w = AmassWriter(tmp_path / "d.npz")
     for p in _poses(8):
         w.write(p)
     w.flush()
     copy = w.journal.read_bytes()
     w.close()
+    return w, copy
+
+
+def test_a_crash_after_the_npz_is_in_place_does_not_duplicate_it(tmp_path):
+    w, copy = _take_and_its_journal(tmp_path)
     w.journal.write_bytes(copy)  # the journal as a crash between rename and unlink left it
     assert recover(w.journal) == (tmp_path / "d.npz", "")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.npz"]
@@ -331,12 +338,7 @@ def test_a_damaged_file_under_the_takes_name_is_left_alone(tmp_path, damage):
     file): the interrupted take is recovered beside it, the file left as it is, and a sink on
     that path starts and records (a damaged zip was an uncaught BadZipFile: the sink never
     ran and `mocapd recover` printed a traceback)."""
-    w = AmassWriter(tmp_path / "d.npz")
-    for p in _poses(8):
-        w.write(p)
-    w.flush()
-    copy = w.journal.read_bytes()
-    w.close()
+    w, copy = _take_and_its_journal(tmp_path)
     if damage == "truncated":
         bad = (tmp_path / "d.npz").read_bytes()[:300]
     elif damage == "zeros":

@@ -431,11 +431,16 @@ def test_heatmap_depth_is_multiplied_by_the_spec_depth_scale(tmp_path):
     (dict(halpe='neck = ["a", "b", "a"]'), r"\[halpe\] neck: give one name or two"),
 ])
 def test_a_bad_model_spec_is_refused_naming_the_file_and_the_key(tmp_path, fields, match):
+    with pytest.raises(ModelError, match=r"bad\.toml.*" + match):
+        load_spec(_bad_spec(tmp_path, **fields))
+
+
+def _bad_spec(tmp_path, extra="", **fields):
+    """_SPEC_OK with ``fields`` replaced and ``extra`` (more sections) appended, as bad.toml."""
     f = dict(input_extra="", kind="regressed", output_extra="", halpe='nose = "a"') | fields
     p = tmp_path / "bad.toml"
-    p.write_text(_SPEC_OK.format(**f))
-    with pytest.raises(ModelError, match=r"bad\.toml.*" + match):
-        load_spec(p)
+    p.write_text(_SPEC_OK.format(**f) + extra)
+    return p
 
 
 @pytest.mark.parametrize("edit,match", [
@@ -482,11 +487,8 @@ def test_a_spec_size_or_count_that_cannot_be_is_refused_at_load(tmp_path, edit, 
     (dict(extra='[detecter]\nfile = "d.onnx"'), r"unknown section or key 'detecter'"),
 ])
 def test_a_spec_value_of_the_wrong_type_or_an_unknown_key_is_refused_at_load(tmp_path, edit, match):
-    f = dict(input_extra="", kind="regressed", output_extra="", halpe='nose = "a"', extra="") | edit
-    p = tmp_path / "bad.toml"
-    p.write_text(_SPEC_OK.format(**{k: v for k, v in f.items() if k != "extra"}) + f["extra"])
     with pytest.raises(ModelError, match=r"bad\.toml.*" + match):
-        load_spec(p)
+        load_spec(_bad_spec(tmp_path, **edit))
 
 
 def test_a_spec_that_is_not_utf8_is_refused_naming_it(tmp_path):
