@@ -19,6 +19,7 @@ from datetime import datetime
 from pathlib import Path
 
 from mocapd.daemon.errors import ConfigError
+from mocapd.daemon.writable import same_file
 
 log = logging.getLogger("mocapd.record")
 
@@ -138,7 +139,7 @@ def main(args) -> int:
     cfg = load_config(args.config, check_files=True)  # it opens the cameras and writes recording.dir
     if args.out:
         out = Path(args.out)
-        if args.config and out.expanduser().resolve() == Path(args.config).expanduser().resolve():
+        if same_file(out, args.config):
             raise ConfigError(f"--out {out}: is the config file (it would be overwritten by the recording)")
     else:
         folder = cfg.resolve_path(cfg.recording.dir)

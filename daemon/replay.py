@@ -37,7 +37,7 @@ import numpy as np
 from mocapd.daemon.config import Config, load_config, validate_dict
 from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.daemon.pipeline import Components, FrameResult, Pipeline, default_components
-from mocapd.daemon.writable import save_npz_deterministic, write_problem
+from mocapd.daemon.writable import same_file, save_npz_deterministic, write_problem
 from mocapd.fitting.types import N_KP
 
 log = logging.getLogger("mocapd.replay")
@@ -132,7 +132,7 @@ def check_output_path(path: str | Path, option: str, inputs: list[str | Path] = 
     p = Path(path).expanduser()
     if p.is_dir():
         raise ConfigError(f"{option} {p}: is a folder, not a file")
-    if any(p.resolve() == Path(i).expanduser().resolve() for i in inputs):
+    if any(same_file(p, i) for i in inputs):
         raise ConfigError(f"{option} {p}: is one of the inputs")
     if (why := write_problem(p.parent)) is not None:
         raise ConfigError(f"{option} {p}: cannot write there ({why})")

@@ -15,7 +15,13 @@ import numpy as np
 
 from mocapd.daemon.errors import MocapError
 
-__all__ = ["save_npz_deterministic", "write_problem"]
+__all__ = ["save_npz_deterministic", "same_file", "write_problem"]
+
+
+def same_file(out: str | Path, other: str | Path | None) -> bool:
+    """Whether the output path ``out`` names the file ``other`` (an input, a config): writing it
+    would overwrite that file. Compared as resolved paths (``~``, ``..`` and links followed)."""
+    return other is not None and Path(out).expanduser().resolve() == Path(other).expanduser().resolve()
 
 
 def write_problem(folder: str | Path, create: bool = True) -> str | None:

@@ -367,8 +367,10 @@ def main(args) -> int:
             what = f"{opt} {upd[key]}" if opt and key in upd else f"[fitting] {key}"
             raise MocapError(f"{what}: {err['msg']}") from e
     out_path = output_path(args.out)  # before the fit: a bad --out must not cost the work
+    from mocapd.daemon.writable import same_file
+
     for what, f in (("the input", args.input), ("the --config file", args.config), ("the --body file", args.body)):
-        if f and Path(f).expanduser().resolve() == out_path.resolve():  # (it was overwritten with the fit)
+        if same_file(out_path, f):  # (it was overwritten with the fit)
             raise MocapError(f"--out {args.out}: is {what}; give the fit another file name")
     data = load_input(args.input)
     body = load_body_model(args.body if args.body != "open" else cfg.body)
