@@ -379,8 +379,10 @@ def main(args) -> int:
     dt = time.perf_counter() - t0
     T = data["kp3d"].shape[0]
     c = data.get("conf", np.ones((T, 26)))
-    err = np.linalg.norm(out["kp3d_fit"] - data["kp3d"], axis=-1)
-    mean_err = float((err * c).sum() / max(c.sum(), 1e-12))
+    with np.errstate(over="ignore", invalid="ignore"):  # (keypoints near 1e308 m: a lost frame)
+        err = np.linalg.norm(out["kp3d_fit"] - data["kp3d"], axis=-1)
+    w = np.where(np.isfinite(err), c, 0.0)
+    mean_err = float((np.where(w > 0, err, 0.0) * w).sum() / max(w.sum(), 1e-12))
     _save(out_path, out)
     lost = int(np.count_nonzero(out["tracking"] == "lost"))
     err_txt = f"mean keypoint error {1e3 * mean_err:.1f} mm" if lost < T else "no keypoint error (no frame fitted)"
@@ -391,8 +393,14 @@ def main(args) -> int:
     if lost:
         how = ("hold the previous pose" if args.no_smooth
                else "are bridged from the frames around them")
-        print(f"warning: {lost} of {T} frames had fewer than {MIN_KEYPOINTS} keypoints above "
-              f"min_conf {cfg.min_conf:g} and {how} (tracking = 'lost')", file=sys.stderr)
+        seen = (c > cfg.min_conf) & np.isfinite(data["kp3d"]).all(-1)
+        few = int(np.count_nonzero(seen.sum(1) < MIN_KEYPOINTS))
+        if few:
+            print(f"warning: {few} of {T} frames had fewer than {MIN_KEYPOINTS} keypoints above "
+                  f"min_conf {cfg.min_conf:g} and {how} (tracking = 'lost')", file=sys.stderr)
+        if lost > few:  # (they had been reported as frames with too few keypoints)
+            print(f"warning: {lost - few} of {T} frames could not be fitted (the fit was not finite: "
+                  f"keypoints out of any body's range?) and {how} (tracking = 'lost')", file=sys.stderr)
     ok = out["tracking"] != "lost"
     if ok.any():
         s = float(np.median(out["scale"][ok]))

@@ -104,6 +104,23 @@ def test_bad_shapes_and_missing_arrays(tmp_path, body_file, capsys):
     assert "no 'kp3d'" in capsys.readouterr().err
 
 
+def test_a_frame_lost_to_a_non_finite_fit_is_said_so_not_as_too_few_keypoints(tmp_path, body_file, capsys):
+    """A frame of keypoints near 1e308 m is lost because its fit is not finite; the summary had
+    called it a frame with fewer than 6 keypoints, and its mean error inf mm."""
+    body, th, trans, kp = _seq()
+    conf = np.ones((6, 26))
+    kp[0] += 1e308
+    conf[3, 5:] = 0.0  # 5 keypoints: too few
+    inp, out = tmp_path / "in.npz", tmp_path / "out.npz"
+    np.savez(inp, kp3d=kp, conf=conf)
+    with np.errstate(all="ignore"):
+        assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file)]) == 0
+    cap = capsys.readouterr()
+    assert "1 of 6 frames had fewer than 6 keypoints" in cap.err
+    assert "1 of 6 frames could not be fitted (the fit was not finite" in cap.err
+    assert "mean keypoint error inf" not in cap.out and "mean keypoint error nan" not in cap.out
+
+
 def test_lost_frames_and_wrong_units_are_reported(tmp_path, body_file, capsys):
     """Frames without enough keypoints, and keypoints in millimetres, are said, not hidden
     behind a 0.0 mm mean error."""
