@@ -38,6 +38,30 @@ class Section(BaseModel):
             raise ValueError("a NUL character (\\u0000) is not allowed here")
         return v
 
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_bool_for_a_number(cls, v, info):
+        # pydantic's lax mode reads true as 1 and false as 0 where a number belongs
+        # (`width = true`, `sign = true`, `[fitting] lr = true` loaded as 1): a slip, not a value
+        if isinstance(v, bool):
+            kinds = _plain_types(cls.model_fields[info.field_name].annotation)
+            if bool not in kinds and kinds & {int, float}:
+                raise ValueError("true or false is not a value for this key (a number is)")
+        return v
+
+
+def _plain_types(ann) -> set:
+    """The plain types an annotation admits (through unions, Optional and Annotated)."""
+    import types
+    import typing
+
+    origin = typing.get_origin(ann)
+    if origin is typing.Annotated:
+        return _plain_types(typing.get_args(ann)[0])
+    if origin is typing.Union or isinstance(ann, types.UnionType):
+        return set().union(*map(_plain_types, typing.get_args(ann)))
+    return {ann} if isinstance(ann, type) else set()
+
 
 # --------------------------------------------------------------------- cameras
 CameraKind = Literal["v4l2", "oak", "video", "images", "mcap", "synthetic", "fake"]

@@ -711,3 +711,18 @@ def test_an_amass_take_longer_than_a_day_is_refused(tmp_path):
     assert [k for _l, k, _m in problems(write(tmp_path, amass.format("1e308")))] == ["outputs[0].max_take_s"]
     assert load_config(write(tmp_path, amass.format("86400.0"))).outputs[0].max_take_s == 86400.0
     assert load_config(write(tmp_path, amass.format("0.0"))).outputs[0].max_take_s == 0.0
+
+
+@pytest.mark.parametrize("text,want", [
+    (f"{CAMERA}width = true\n", (4, "cameras[0].width")),
+    (f"{CAMERA}device = false\n", (4, "cameras[0].device")),  # str | int: an index, not a bool
+    (f"{CAMERA}[fitting]\nlr = true\n", (5, "fitting.lr")),
+    (f"{CAMERA}[filter]\nmin_cutoff_hz = true\n", (5, "filter.min_cutoff_hz")),
+])
+def test_true_or_false_where_a_number_belongs_is_refused(tmp_path, text, want):
+    """pydantic's lax mode read `width = true` as 1 and `lr = true` as 1.0: a slip that loaded
+    as a value. A number (or a name) is needed there; a number for a bool stays accepted."""
+    ((line, key, msg),) = problems(write(tmp_path, text))
+    assert (line, key) == want and "true or false is not a value for this key" in msg
+    cfg = load_config(write(tmp_path, f"{CAMERA}[preview]\nenabled = 0\n[filter]\nenabled = 1\n"))
+    assert cfg.preview.enabled is False and cfg.filter.enabled is True
