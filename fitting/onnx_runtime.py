@@ -163,6 +163,9 @@ _dims = _check("a list of integers", lambda v: isinstance(v, list) and all(
     x is None or (isinstance(x, int) and not isinstance(x, bool)) for x in v))
 
 
+_any = _check("anything", lambda v: True)  # (checked with its own message in load_spec)
+
+
 def _int_ge(lo: int):
     return _check(f"an integer >= {lo}", lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= lo)
 
@@ -176,7 +179,7 @@ _DEPTH_OPTS = {"depth_scale": _num, "depth_in_crop_pixels": _bool,
 _OUTPUT_OPTS = {
     "heatmaps_2p5d": {"depth": _str, "beta": _pos, "conf": _one_of("peak_sigmoid", "peak_prob", "none"),
                       **_DEPTH_OPTS},
-    "regressed": {"count": _int_ge(1), "fields": _str_list, "activation": _str_list,
+    "regressed": {"count": _any, "fields": _str_list, "activation": _str_list,
                   "origin": _one_of("centre", "corner"), **_DEPTH_OPTS},
     "presence": {"activation": _one_of("sigmoid", "none")},
     "mask": {"activation": _one_of("sigmoid", "none")},
@@ -186,6 +189,8 @@ _OUTPUT_OPTS = {
 _COMMON_OPTS = {"name": _str, "kind": _str, "shape": _dims, "layout": _one_of("NCHW", "NHWC")}
 _SECTIONS = {
     "model": {"name": _str, "file": _str, "family": _str, "keypoints": _str_list},
+    "input": {"name": _str, "width": _any, "height": _any, "layout": _any, "colour": _any, "mean": _any,
+              "std": _any},
     "roi": {"center": _int_ge(0), "scale_point": _int_ge(0), "enlarge": _pos},
     "detector": {"file": _str, "input": _str, "size": _int_ge(1), "regressors": _str, "scores": _str,
                  "min_score": _unit, "enlarge": _pos},
@@ -220,12 +225,6 @@ def load_spec(path_or_name: str | Path) -> ModelSpec:
     m = d.get("model", {})
     inp = _need(d, "input", str(path))
     w = f"{path} [input]"
-    if not isinstance(inp, dict):
-        raise ModelError(f"{w}: must be a table, got {inp!r}")
-    known_in = ("name", "width", "height", "layout", "colour", "mean", "std")
-    for k in inp:
-        if k not in known_in:
-            raise ModelError(f"{w}: unknown key {k!r} (known: {', '.join(sorted(known_in))})")
     layout = str(inp.get("layout", "NCHW")).upper()
     colour = str(inp.get("colour", "RGB")).upper()
     if layout not in ("NCHW", "NHWC"):
