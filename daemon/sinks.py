@@ -77,6 +77,7 @@ class Sink:
         self.errors = 0
         self.last_error = ""
         self._rate = _RateMeter()
+        self._faults_logged: set[tuple[str, type]] = set()
 
     # ---------------------------------------------------------------- public
     def start(self) -> None:
@@ -153,6 +154,14 @@ class Sink:
         self.errors += 1
         self.last_error = f"{type(e).__name__}: {e}"
 
+    def _fault(self, e: Exception, what: str) -> None:
+        """A fault no step expects (a bug, a value a library refuses) on ``what``: counted, and
+        logged with its traceback once per kind (no log flood); the sink goes on."""
+        self._error(e)
+        if (what, type(e)) not in self._faults_logged:
+            self._faults_logged.add((what, type(e)))
+            log.exception("sink %s: %s (%s); going on", self.name, what, e)
+
     def _thread_main(self) -> None:
         try:
             self._run()
@@ -171,7 +180,6 @@ class EventSink(Sink):
         super().__init__(name, queue_len)
         self.reconnect_max_s = reconnect_max_s
         self.connected = False
-        self._faults_logged: set[type] = set()
 
     def _open(self) -> None: ...
     def _handle(self, pose: BodyPose) -> None: ...
@@ -211,11 +219,8 @@ class EventSink(Sink):
                 self._safe_close()
             except MocapError as e:
                 self._error(e)
-            except Exception as e:  # a fault on one pose (a bug, a value a library refuses):
-                self._error(e)  # reported, and the sink goes on with the next pose, not dead
-                if type(e) not in self._faults_logged:  # (once per kind of fault: no log flood)
-                    self._faults_logged.add(type(e))
-                    log.exception("sink %s: a pose failed (%s); skipped, going on", self.name, e)
+            except Exception as e:  # a fault on one pose: skipped, the sink goes on, not dead
+                self._fault(e, "a pose failed")
         # drain what is left (files keep every pose they were given)
         while (pose := self._pop_latest_all()) is not None:
             try:
@@ -277,7 +282,6 @@ class HardwareSink(Sink):
         self._estop_tried = -1  # the latch generation an immediate safe-off connection was tried for
         self.last_command: np.ndarray | None = None
         self._fault_since: float | None = None  # first tick of a run of failing ticks
-        self._faults_logged: set[tuple[str, type]] = set()
         b = driver.budget()
         self.budget = b
         if not b.fits:
@@ -352,7 +356,7 @@ class HardwareSink(Sink):
                 self.safety.update(cmds, pose.tracking, now)
                 self.processed += 1
             except Exception as e:  # a fault on one pose costs that pose: the safety layer sees no
-                self._fault_logged_once(e, "a pose failed")  # fresh one (its watchdog acts)
+                self._fault(e, "a pose failed")  # fresh one (its watchdog acts)
         # a latch cleared while this sink is in its e-stop (safe-off sent, or the last step said
         # estop): the input is read now, before anything (enable, a command) can reach the device,
         # not up to 50 ms later
@@ -373,9 +377,7 @@ class HardwareSink(Sink):
                 # silent servo) would close the link before it, and the off would wait for the
                 # reconnect
                 if not self._off_applied:
-                    self.driver.safe_off()
-                    self._off_applied = True
-                    self.safe_offs += 1
+                    self._safe_off()
                     log.warning("output %s: e-stop (%s): actuators off", self.name, self.latch.reason)
                 self.driver.poll_status(now)
                 return
@@ -397,11 +399,11 @@ class HardwareSink(Sink):
         except (SafetyError, ValueError, OverflowError) as e:  # validated at build; refuse and report
             self._error(e)
 
-    def _fault_logged_once(self, e: Exception, what: str) -> None:
-        self._error(e)
-        if (what, type(e)) not in self._faults_logged:  # once per kind of fault: no log flood
-            self._faults_logged.add((what, type(e)))
-            log.exception("output %s: %s (%s); going on", self.name, what, e)
+    def _safe_off(self) -> None:
+        """Actuators off, once per e-stop (raises what the driver raises)."""
+        self.driver.safe_off()
+        self._off_applied = True
+        self.safe_offs += 1
 
     def _tick_fault(self, e: Exception, now: float) -> None:
         """A tick that raised what no step expects (a bug, a value a library refuses): counted
@@ -409,7 +411,7 @@ class HardwareSink(Sink):
         time trip the e-stop latch and send the safe-off: a sink that cannot compute its
         commands must not leave the actuators on their last one (its thread had ended, with no
         watchdog, no ease to neutral and no safe-off)."""
-        self._fault_logged_once(e, "a tick failed")
+        self._fault(e, "a tick failed")
         if self._fault_since is None:
             self._fault_since = now
         if now - self._fault_since < self.cfg.watchdog_s or self.latch.tripped:
@@ -419,9 +421,7 @@ class HardwareSink(Sink):
                   now - self._fault_since)  # fmt: skip
         if self.connected and not self._off_applied:
             try:
-                self.driver.safe_off()
-                self._off_applied = True
-                self.safe_offs += 1
+                self._safe_off()
             except Exception as e2:  # noqa: BLE001 - reported; the latch holds whatever happens
                 self._error(e2)
 
