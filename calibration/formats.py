@@ -277,9 +277,7 @@ def _camera_from_table(key: str, table: Mapping, source: str) -> CameraModel:
         if bool(table.get("fisheye", False)):
             raise ConfigError(f"{where}: fisheye cameras are not supported")
         cam = CameraModel(name=name, K=K, dist=dist, size_wh=size_wh, R=R, t=t)
-        problems = cam.intrinsics_problems()
-        if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(t))):
-            problems.append("rotation and translation must be finite")
+        problems = camera_problems(cam)  # (R is a rotation when rvec is finite: Rodrigues or nearest)
         if problems:
             raise ConfigError(f"{where}: camera {name!r}: " + "; ".join(problems))
         return cam
@@ -287,6 +285,18 @@ def _camera_from_table(key: str, table: Mapping, source: str) -> CameraModel:
         raise
     except (KeyError, IndexError, TypeError, ValueError, cv2.error) as e:
         raise ConfigError(f"{where}: bad camera table: {e}") from e
+
+
+def camera_problems(cam: CameraModel) -> list[str]:
+    """What makes ``cam`` unusable: its intrinsics' problems, a non-finite rotation or
+    translation, a rotation that is none. The one check of a calibration file's cameras and of
+    a recording's (``mocapd.drivers.recording``)."""
+    problems = cam.intrinsics_problems()
+    if not (np.all(np.isfinite(cam.R)) and np.all(np.isfinite(cam.t))):
+        problems.append("rotation and translation must be finite")
+    elif (why := _not_a_rotation(cam.R)) is not None:
+        problems.append(f"rotation {why}")
+    return problems
 
 
 ROTATION_TOL = 1e-3  # |R^T R - I| allowed in a file's rotation matrix (values printed to ~6 digits)

@@ -819,13 +819,9 @@ def _usable(cam: CameraModel) -> CameraModel:
     what is wrong: the checks a calibration file gets (a null in K reads as NaN; a zero K, a
     zero size, an R that is no rotation). Taken as it was, a NaN or zero K made every 3D
     keypoint NaN, and a NaN R or t ended triangulation in an SVD that did not converge."""
-    from mocapd.calibration.formats import _not_a_rotation
+    from mocapd.calibration.formats import camera_problems
 
-    problems = cam.intrinsics_problems()
-    if not (np.all(np.isfinite(cam.R)) and np.all(np.isfinite(cam.t))):
-        problems.append("rotation and translation must be finite")
-    elif (why := _not_a_rotation(cam.R)) is not None:
-        problems.append(f"rotation {why}")
+    problems = camera_problems(cam)
     if problems:
         raise ValueError(f"camera {cam.name!r}: " + "; ".join(problems))
     return cam
