@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from mocapd.daemon.errors import MocapError
+from mocapd.fitting.kama import sanitize
 from mocapd.fitting.refine import FitState
 from mocapd.fitting.rotations import quat_nlerp, quat_to_rotvec, rotvec_nearest, rotvec_to_quat
 from mocapd.fitting.streaming import MIN_KEYPOINTS
@@ -393,8 +394,8 @@ def main(args) -> int:
     if lost:
         how = ("hold the previous pose" if args.no_smooth
                else "are bridged from the frames around them")
-        seen = (c > cfg.min_conf) & np.isfinite(data["kp3d"]).all(-1)
-        few = int(np.count_nonzero(seen.sum(1) < MIN_KEYPOINTS))
+        few = sum(np.count_nonzero(sanitize(x, cf, cfg.min_conf)[1]) < MIN_KEYPOINTS  # (the fitter's rule)
+                  for x, cf in zip(data["kp3d"], c, strict=True))
         if few:
             print(f"warning: {few} of {T} frames had fewer than {MIN_KEYPOINTS} keypoints above "
                   f"min_conf {cfg.min_conf:g} and {how} (tracking = 'lost')", file=sys.stderr)
