@@ -429,6 +429,29 @@ def test_heatmap_depth_is_multiplied_by_the_spec_depth_scale(tmp_path):
     (dict(kind="heatmaps_2p5d"), r"outputs\[0\] \(y\): missing key 'depth'"),
     (dict(halpe='nose = "a"\nchin = "b"'), r"\[halpe\]: not Halpe-26 names: \['chin'\]"),
     (dict(halpe='neck = ["a", "b", "a"]'), r"\[halpe\] neck: give one name or two"),
+    # a value of the wrong type or range: each had passed the load, then failed on every frame
+    # (float("x") in the decoder) or was silently taken for something else
+    (dict(output_extra='depth_scale = "x"'), r"outputs\[0\] \(y\): depth_scale must be a finite number, got 'x'"),
+    (dict(output_extra="depth_scale = nan"), r"depth_scale must be a finite number, got nan"),
+    (dict(output_extra='origin = "center"'), r"origin must be one of 'centre', 'corner', got 'center'"),
+    (dict(output_extra="fields = 3"), r"fields must be a list of distinct strings, got 3"),
+    (dict(output_extra='fields = ["x", "z"]'), r"fields must include 'x' and 'y'"),
+    (dict(output_extra='activation = ["score"]'), r"activation names \['score'\], which are not in fields"),
+    (dict(output_extra="depth_in_crop_pixels = 1"), r"depth_in_crop_pixels must be true or false, got 1"),
+    (dict(output_extra="depht_scale = 0.25"), r"outputs\[0\] \(y\): unknown key 'depht_scale'"),
+    (dict(kind="heatmaps_2p5d", output_extra='depth = "d"\nbeta = 0'), r"beta must be a number > 0, got 0"),
+    (dict(kind="heatmaps_2p5d", output_extra='depth = "d"\nconf = "max"'), r"conf must be one of 'peak_sigmoid'"),
+    (dict(kind="heatmaps_2p5d", output_extra="depth = 3"), r"depth must be a string, got 3"),
+    (dict(input_extra='std = "x"'), r"\[input\]: mean and std must be numbers"),
+    (dict(input_extra="mean = [0.5, nan, 0.5]"), r"\[input\]: mean/std must have 1 or 3 values"),
+    (dict(input_extra='colour = "RGB"\ncolor = "BGR"'), r"\[input\]: unknown key 'color'"),
+    (dict(halpe="nose = 3"), r"\[halpe\] nose: give a keypoint name, or two in a list, got 3"),
+    (dict(extra="[roi]\ncenter = 5\nscale_point = 1"), r"\[roi\]: center = 5 is not a landmark index \(the model gives 2\)"),
+    (dict(extra="[roi]\ncenter = 0"), r"\[roi\]: give center and scale_point together"),
+    (dict(extra="[roi]\nenlarge = -1.0"), r"\[roi\]: enlarge must be a number > 0, got -1.0"),
+    (dict(extra='[detector]\nsize = "224"'), r"\[detector\]: size must be an integer >= 1, got '224'"),
+    (dict(extra="[detector]\nmin_score = 2"), r"\[detector\]: min_score must be a number in \[0, 1\], got 2"),
+    (dict(extra='[detecter]\nfile = "d.onnx"'), r"unknown section or key 'detecter'"),
 ])
 def test_a_bad_model_spec_is_refused_naming_the_file_and_the_key(tmp_path, fields, match):
     with pytest.raises(ModelError, match=r"bad\.toml.*" + match):
@@ -459,36 +482,6 @@ def test_a_spec_size_or_count_that_cannot_be_is_refused_at_load(tmp_path, edit, 
         load_spec(p)
     p.write_text(txt)
     load_spec(p)
-
-
-@pytest.mark.parametrize("edit,match", [
-    # a value of the wrong type or range: each had passed the load, then failed on every frame
-    # (float("x") in the decoder) or was silently taken for something else
-    (dict(output_extra='depth_scale = "x"'), r"outputs\[0\] \(y\): depth_scale must be a finite number, got 'x'"),
-    (dict(output_extra="depth_scale = nan"), r"depth_scale must be a finite number, got nan"),
-    (dict(output_extra='origin = "center"'), r"origin must be one of 'centre', 'corner', got 'center'"),
-    (dict(output_extra="fields = 3"), r"fields must be a list of distinct strings, got 3"),
-    (dict(output_extra='fields = ["x", "z"]'), r"fields must include 'x' and 'y'"),
-    (dict(output_extra='activation = ["score"]'), r"activation names \['score'\], which are not in fields"),
-    (dict(output_extra="depth_in_crop_pixels = 1"), r"depth_in_crop_pixels must be true or false, got 1"),
-    (dict(output_extra="depht_scale = 0.25"), r"outputs\[0\] \(y\): unknown key 'depht_scale'"),
-    (dict(kind="heatmaps_2p5d", output_extra='depth = "d"\nbeta = 0'), r"beta must be a number > 0, got 0"),
-    (dict(kind="heatmaps_2p5d", output_extra='depth = "d"\nconf = "max"'), r"conf must be one of 'peak_sigmoid'"),
-    (dict(kind="heatmaps_2p5d", output_extra="depth = 3"), r"depth must be a string, got 3"),
-    (dict(input_extra='std = "x"'), r"\[input\]: mean and std must be numbers"),
-    (dict(input_extra="mean = [0.5, nan, 0.5]"), r"\[input\]: mean/std must have 1 or 3 values"),
-    (dict(input_extra='colour = "RGB"\ncolor = "BGR"'), r"\[input\]: unknown key 'color'"),
-    (dict(halpe="nose = 3"), r"\[halpe\] nose: give a keypoint name, or two in a list, got 3"),
-    (dict(extra="[roi]\ncenter = 5\nscale_point = 1"), r"\[roi\]: center = 5 is not a landmark index \(the model gives 2\)"),
-    (dict(extra="[roi]\ncenter = 0"), r"\[roi\]: give center and scale_point together"),
-    (dict(extra="[roi]\nenlarge = -1.0"), r"\[roi\]: enlarge must be a number > 0, got -1.0"),
-    (dict(extra='[detector]\nsize = "224"'), r"\[detector\]: size must be an integer >= 1, got '224'"),
-    (dict(extra="[detector]\nmin_score = 2"), r"\[detector\]: min_score must be a number in \[0, 1\], got 2"),
-    (dict(extra='[detecter]\nfile = "d.onnx"'), r"unknown section or key 'detecter'"),
-])
-def test_a_spec_value_of_the_wrong_type_or_an_unknown_key_is_refused_at_load(tmp_path, edit, match):
-    with pytest.raises(ModelError, match=r"bad\.toml.*" + match):
-        load_spec(_bad_spec(tmp_path, **edit))
 
 
 def test_a_spec_that_is_not_utf8_is_refused_naming_it(tmp_path):
