@@ -29,6 +29,7 @@ information, to 0 at ``min_parallax_deg``, where the point is dropped.
 from __future__ import annotations
 
 from itertools import combinations
+from typing import NamedTuple
 
 import numpy as np
 
@@ -378,6 +379,7 @@ def correct_swaps(
     max_error_px: float | None = None,
     ratio: float = 0.5,
     prior: np.ndarray | None = None,
+    anatomy: Anatomy | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Left/right label swaps of single views, found against the other views and undone.
 
@@ -397,9 +399,11 @@ def correct_swaps(
     when the view's group as it is lies closer to the prior's projection than exchanged
     (over the pairs whose both points the prior knows, at least two).
 
-    Two views (:func:`_correct_swaps_two`) need the prior: the views can show that their
-    labels disagree, never which of them is wrong (exchanging either gives the same points,
-    named the other way round), so the prior names them; without one nothing is changed.
+    Two views (:func:`_correct_swaps_two`) need the prior or the ``anatomy``: the views can
+    show that their labels disagree, never which of them is wrong (exchanging either gives
+    the same points, named the other way round), so the prior names them, or, where it knows
+    nothing of the group (the first frames, after a gap), the body's handedness does; with
+    neither nothing is changed.
 
     uv (C, N, 2) pixels, conf (C, N); -> (uv, conf) with the swaps undone (copies) and
     ``swapped (C, G)`` bool.
@@ -408,8 +412,8 @@ def correct_swaps(
     uv = np.array(uv, dtype=np.float64)
     conf = np.array(conf, dtype=np.float64)
     swapped = np.zeros((C, len(groups)), dtype=bool)
-    if C == 2 and groups and prior is not None:
-        return _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, prior, swapped)
+    if C == 2 and groups and (prior is not None or anatomy is not None):
+        return _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, prior, swapped, anatomy)
     if C < 3 or not groups:
         return uv, conf, swapped
     idx = np.array(sorted({i for g in groups for pair in g for i in pair}))
@@ -474,8 +478,60 @@ def correct_swaps(
     return uv, conf, swapped
 
 
-def _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, prior, swapped):
-    """:func:`correct_swaps` for two views (uv, conf already copies; prior (N, 3) given).
+class Anatomy(NamedTuple):
+    """Keypoint indices that tell a body's left from its right without trusting any view's
+    left/right labels (:func:`handedness`): the nose and the (left, right) pairs of the ears,
+    shoulders, hips, big toes and heels, whose midpoints do not depend on the labels."""
+
+    nose: int
+    ears: tuple[int, int]
+    shoulders: tuple[int, int]
+    hips: tuple[int, int]
+    toes: tuple[int, int]
+    heels: tuple[int, int]
+
+
+HANDEDNESS_MIN = 0.3  # |cos| below which the body's left is not told (a lateral axis ~73 deg off)
+MIXED_RATIO = 0.1  # exchanged, a group that reprojects this much better had its labels mixed
+
+
+def handedness(cams: list[CameraModel], uv: np.ndarray, conf: np.ndarray, anatomy: Anatomy,
+               min_conf: float = 0.3) -> np.ndarray | None:
+    """The body's left as a unit vector (world frame), from label-free points only, or None.
+
+    Up runs from the hips' midpoint to the shoulders'; forward is the sum of two unit
+    directions, the head's (ears' midpoint to nose) and the feet's (heels' midpoint to big
+    toes'), each a midpoint of a left/right pair in every view and so the same whichever way a
+    view names them; a person's left is up x forward (x left, y up, z forward: right-handed,
+    as a calibration's world frame is). Each point needs two views above ``min_conf``; a cue
+    that is missing gives None (either alone told the wrong side on 2 of 135 disagreeing
+    pairs of the Pose2Sim demo, the sum on none)."""
+    def mid(pair):
+        a, b = pair
+        return (uv[:, a] + uv[:, b]) / 2, np.minimum(conf[:, a], conf[:, b])
+
+    pts = [(uv[:, anatomy.nose], conf[:, anatomy.nose])] + [mid(p) for p in (
+        anatomy.ears, anatomy.shoulders, anatomy.hips, anatomy.toes, anatomy.heels)]
+    u = np.stack([p for p, _ in pts], 1)
+    xn = undistort_views(cams, u)
+    w = np.stack([c for _, c in pts], 1)
+    w = np.where(np.isfinite(xn).all(-1) & (w > min_conf), w, 0.0)
+    if ((w > 0).sum(0) < 2).any():
+        return None
+    nose, ears, shoulders, hips, toes, heels = _dlt(_extrinsics(cams), xn, w)
+    up = shoulders - hips
+    fwd = [nose - ears, toes - heels]
+    n = [np.linalg.norm(v) for v in [up, *fwd]]
+    if not (np.isfinite(n).all() and min(n) > 1e-6):
+        return None
+    left = np.cross(up, fwd[0] / n[1] + fwd[1] / n[2])
+    nl = np.linalg.norm(left)
+    return left / nl if nl > 1e-9 else None
+
+
+def _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, prior, swapped, anatomy=None):
+    """:func:`correct_swaps` for two views (uv, conf already copies; a prior (N, 3) or an
+    anatomy given).
 
     Per group, over the points that both views see together with their partners (at least
     two): the group triangulated as it is and with view 1's left and right exchanged, each
@@ -487,11 +543,22 @@ def _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, pr
     prior as the points as they are (mean distance over the points whose partners the prior
     also knows, at least two): two views can agree within the threshold on a left and a right
     ray when the legs lie along the cameras' epipolar lines. The prior also decides which
-    view is exchanged: the one whose labels leave the points farther from it."""
+    view is exchanged: the one whose labels leave the points farther from it.
+
+    Where the prior knows fewer than two of the group's points with their partners (none
+    given, or the body was not seen a moment ago), the body's handedness (:func:`handedness`,
+    from ``anatomy``) stands in for it. The group's first pair is its root across the body
+    (the hips, the shoulders, the eyes). The labels are taken to be mixed when the first rule
+    holds, or the exchange reprojects MIXED_RATIO times as well or better, or (views that
+    agree on mixed labels, as in the second rule's case) the root pair as it is lies less
+    across the body than exchanged (its cos to the body's left smaller by HANDEDNESS_MIN);
+    the exchanged root pair, named as view 0 names it, then points along the body's left or
+    against it (|cos| at least HANDEDNESS_MIN), which names the view. Undecided, nothing is
+    changed."""
     Rt = _extrinsics(cams)
     f_px = _focal_px(cams)
     thr = _thresholds(cams, max_error_px)[:, None]
-    Xp = np.asarray(prior, dtype=np.float64)
+    Xp = np.full((uv.shape[1], 3), np.nan) if prior is None else np.asarray(prior, dtype=np.float64)
     # every group's points at once (one undistortion, one DLT as they are and one exchanged):
     # position k holds point idx[k], its partner at partner[k], its group's positions in span
     idx, partner, span = [], [], []
@@ -519,6 +586,7 @@ def _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, pr
     dist_as = np.linalg.norm(np.nan_to_num(X_as) - np.nan_to_num(P), axis=-1)
     dist_v0 = np.linalg.norm(np.nan_to_num(X_ex) - np.nan_to_num(P), axis=-1)  # view 0 names them right
     dist_v1 = np.linalg.norm(np.nan_to_num(X_ex[partner]) - np.nan_to_num(P), axis=-1)  # view 1 does
+    left = None  # the body's left, once a group needs it (False: it cannot be told)
     for gi, (g, sl) in enumerate(zip(groups, span, strict=True)):
         if pair_seen[sl].sum() < 2 or fin[sl].sum() < 2:
             continue
@@ -527,12 +595,32 @@ def _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, pr
         if not s_ex < s_as:
             continue
         kn = known[sl]
-        if kn.sum() < 2:
-            continue
-        d_as, d_v0, d_v1 = (float(d[sl][kn].mean()) for d in (dist_as, dist_v0, dist_v1))
-        if not ((s_as > 1.0 and s_ex < ratio * s_as) or min(d_v0, d_v1) < ratio * d_as):
-            continue
-        v = 1 if d_v0 <= d_v1 else 0
+        if kn.sum() >= 2:
+            d_as, d_v0, d_v1 = (float(d[sl][kn].mean()) for d in (dist_as, dist_v0, dist_v1))
+            if not ((s_as > 1.0 and s_ex < ratio * s_as) or min(d_v0, d_v1) < ratio * d_as):
+                continue
+            v = 1 if d_v0 <= d_v1 else 0
+        else:  # no prior for the group: the labels must fail and the body's handedness tell
+            if anatomy is None:
+                continue
+            if left is None:
+                left = handedness(cams, uv, conf, anatomy, min_conf)
+                if left is None:
+                    left = False
+            a, b = sl.start, sl.start + len(g)  # the root pair, named as view 0 names it
+            if left is False or not (fin[a] and fin[b]):
+                continue
+            lr = X_ex[a] - X_ex[b]
+            c = float(lr @ left) / max(float(np.linalg.norm(lr)), 1e-12)
+            if abs(c) < HANDEDNESS_MIN:
+                continue
+            if not ((s_as > 1.0 and s_ex < ratio * s_as) or s_ex < MIXED_RATIO * s_as):
+                # views that agree on mixed labels? As they are, the root pair lies less across
+                # the body than exchanged, by a margin
+                lr = X_as[a] - X_as[b]
+                if not float(lr @ left) < (abs(c) - HANDEDNESS_MIN) * float(np.linalg.norm(lr)):
+                    continue
+            v = 1 if c > 0 else 0  # view 0 names the body's left as it is: view 1 is wrong
         for a, b in g:
             uv[v, [a, b]] = uv[v, [b, a]]
             conf[v, [a, b]] = conf[v, [b, a]]

@@ -32,6 +32,7 @@ any of them for fakes; :func:`default_components` wires the real ones.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import queue
 import threading
@@ -65,6 +66,10 @@ SWAP_GROUP_NAMES = ("legs", "arms", "face")
 SWAP_PRIOR_MAX_NS = 100_000_000
 SWAP_GROUPS = [[(HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for n in parts] for parts in (
     ("hip", "knee", "ankle", "big_toe", "small_toe", "heel"), ("shoulder", "elbow", "wrist"), ("eye", "ear"))]
+# with two views and no prior the body's handedness names the wrong view (correct_swaps' anatomy)
+SWAP_ANATOMY = {"nose": HALPE_INDEX["nose"], **{
+    key: (HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for key, n in (
+        ("ears", "ear"), ("shoulders", "shoulder"), ("hips", "hip"), ("toes", "big_toe"), ("heels", "heel"))}}
 
 
 @dataclass
@@ -115,6 +120,9 @@ def default_components() -> Components:
     recorder = imp("mocapd.drivers.recording", "McapRecorder", "recording")
     load_calib = imp("mocapd.calibration.formats", "load_calibration", "calibration files")
     swaps = imp("mocapd.calibration.triangulate", "correct_swaps", "left/right swap correction")
+    anatomy = imp("mocapd.calibration.triangulate", "Anatomy", "left/right swap correction")
+    if isinstance(anatomy, type):  # (not the stand-in of a missing module)
+        swaps = functools.partial(swaps, anatomy=anatomy(**SWAP_ANATOMY))
 
     def make_fitter(fcfg):
         return fitter_cls(load_body(fcfg.body), fcfg, compile=getattr(fcfg, "compile", "wait"))

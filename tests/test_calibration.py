@@ -484,6 +484,107 @@ def test_correct_swaps_two_views_that_agree_on_the_wrong_legs():
     assert not sw.any() and np.array_equal(out, bad)
 
 
+def _anatomy():
+    from mocapd.calibration.triangulate import Anatomy
+    from mocapd.daemon.pipeline import SWAP_ANATOMY
+
+    return Anatomy(**SWAP_ANATOMY)
+
+
+def test_handedness_is_the_bodys_left_whatever_the_labels():
+    """The body's left from label-free points (the nose, the midpoints of the ears, shoulders,
+    hips, toes and heels): the toy person's left, turned with it, in every view's labelling."""
+    from mocapd.calibration.triangulate import handedness
+    from mocapd.daemon.pipeline import SWAP_GROUPS
+    from mocapd.fitting import rotations as rot
+
+    rng = np.random.default_rng(4)
+    cams = ring_rig(4)[:2]
+    for seed in (0, 1, 2, 3, 4):
+        X = _person(seed)
+        turn = rot.rotvec_to_rotmat(np.array([0.0, 0.4 + 0.3 * seed, 0.0]))
+        uv = _observations(cams, X, 0.7, rng)
+        conf = np.full((2, 26), 0.9)
+        for g in (None, 0, 1, 2):
+            u = uv if g is None else _exchanged(uv, 1, SWAP_GROUPS[g])
+            left = handedness(cams, u, conf, _anatomy())
+            assert left @ (turn @ [1.0, 0.0, 0.0]) > 0.9, (seed, g, left)
+    conf[:, _anatomy().nose] = 0.1  # a cue not seen: not told
+    assert handedness(cams, uv, conf, _anatomy()) is None
+
+
+def test_correct_swaps_two_views_without_a_prior_the_body_names_the_wrong_view():
+    """With no prior (the first frame set, after a gap), the body's own handedness names which
+    of two disagreeing views has the group the wrong way round; before, nothing was changed
+    and the first prior carried the wrong names for as long as the views disagreed. Views that
+    agree are left alone, and so is everything when the head or feet are not seen."""
+    from mocapd.calibration.triangulate import correct_swaps
+    from mocapd.daemon.pipeline import SWAP_GROUPS
+
+    rng = np.random.default_rng(11)
+    for seed in (0, 2, 4):
+        X = _person(seed)
+        cams = ring_rig(4)[:2]
+        uv = _observations(cams, X, 0.7, rng)
+        conf = np.full((2, 26), 0.9)
+        out, _, sw = correct_swaps(cams, uv, conf, SWAP_GROUPS, anatomy=_anatomy())
+        assert not sw.any() and np.array_equal(out, uv)
+        for v in (0, 1):
+            for g in (0, 1):
+                bad = _exchanged(uv, v, SWAP_GROUPS[g])
+                fixed, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, anatomy=_anatomy())
+                assert sw[v, g] and sw.sum() == 1, (seed, v, g, sw)
+                np.testing.assert_array_equal(fixed, uv)
+                blind = conf.copy()
+                blind[:, [_anatomy().nose, *_anatomy().toes]] = 0.0
+                out, _, sw = correct_swaps(cams, bad, blind, SWAP_GROUPS, anatomy=_anatomy())
+                assert not sw.any() and np.array_equal(out, bad)
+    # a prior that knows the group still decides (here: against the anatomy)
+    mirrored = _exchanged(X[None], 0, SWAP_GROUPS[0])[0]
+    bad = _exchanged(uv, 1, SWAP_GROUPS[0])
+    _, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, prior=mirrored + 0.02, anatomy=_anatomy())
+    assert sw[0, 0] and not sw[1, 0]
+
+
+def test_correct_swaps_two_views_that_agree_on_the_wrong_legs_without_a_prior():
+    """Legs along the baseline, the views agreeing within the threshold on mixed labels: as
+    they are, the left hip lies to the body's right, so the handedness finds the mix-up and
+    names the view without a prior."""
+    from mocapd.calibration.triangulate import correct_swaps
+    from mocapd.daemon.pipeline import SWAP_GROUPS
+
+    legs = SWAP_GROUPS[0]
+    X = _person()
+    left = [i for i, _ in legs]
+    X[left] = X[[j for _, j in legs]] + [0.25, 0.04, 0.0]  # 25 cm beside its right one along the baseline
+    K = np.array([[1400.0, 0, 540], [0, 1400.0, 960], [0, 0, 1]])
+    cams = [CameraModel(f"cam{i}", K, np.zeros(5), (1080, 1920)).look_at([x, 1.2, 3.5], [0.0, 0.9, 0.0])
+            for i, x in enumerate((-0.6, 0.6))]  # fmt: skip
+    uv = _observations(cams, X, 0.3, np.random.default_rng(2))
+    conf = np.full((2, 26), 0.9)
+    for v in (0, 1):
+        bad = _exchanged(uv, v, legs)
+        fixed, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, anatomy=_anatomy())
+        assert sw[v, 0] and sw.sum() == 1, sw
+        np.testing.assert_array_equal(fixed, uv)
+    out, _, sw = correct_swaps(cams, uv, conf, SWAP_GROUPS, anatomy=_anatomy())
+    assert not sw.any() and np.array_equal(out, uv)
+
+
+def test_the_fusion_gives_the_swap_check_the_anatomy():
+    """The daemon's swap check (default components) has the Halpe anatomy bound: two views,
+    no prior, one view's arms the wrong way round: undone."""
+    from mocapd.daemon.pipeline import SWAP_GROUPS, default_components
+
+    X = _person()
+    cams = ring_rig(4)[:2]
+    uv = _observations(cams, X, 0.7, np.random.default_rng(1))
+    bad = _exchanged(uv, 0, SWAP_GROUPS[1])
+    fixed, _, sw = default_components().correct_swaps(cams, bad, np.full((2, 26), 0.9), SWAP_GROUPS, prior=None)
+    assert sw[0, 1] and sw.sum() == 1
+    np.testing.assert_array_equal(fixed, uv)
+
+
 def _cli(capsys, *argv):
     """(exit status, stderr) of ``mocapd ARGV``; argparse's exit counts as a status."""
     from mocapd.daemon.cli import main

@@ -156,3 +156,49 @@ def test_triangulated_demo_person_has_human_geometry(pose2sim_demo, qca):
     nose = np.nanmedian(X[:, H["nose"], 2])
     assert 1.2 < nose - feet < 1.75  # a person about 1.7 m tall
     assert np.linalg.norm(np.nanmedian(X[:, H["hip"], :2], axis=0)) < 2.0
+
+
+@pytest.mark.slow
+def test_two_views_starting_mid_swap_are_put_right_by_the_bodys_handedness(pose2sim_demo, qca):
+    """On demo frames 47-50 cam02 has the legs and the arms the wrong way round (the four
+    views' swap check says so). A two-view pair with cam02 that starts there has no prior to
+    name the wrong view; the body's handedness does, frame by frame, for every pair: before,
+    nothing was changed and the first prior carried cam02's names."""
+    from mocapd.calibration.triangulate import correct_swaps
+    from mocapd.drivers.cameras.cv2_capture import VideoReader
+
+    try:
+        from mocapd.daemon.config import ModelConfig
+        from mocapd.daemon.pipeline import SWAP_GROUPS, default_components
+        from mocapd.drivers.frame import Frame
+        from mocapd.fitting.perception import PersonKeypointDetector
+
+        det = PersonKeypointDetector(ModelConfig(warmup_runs=0), with_mask=False)
+    except Exception as e:  # the perception area is not there (or has no model): not this test's subject
+        pytest.skip(f"perception not available: {e}")
+    cams = import_qca(qca)
+    names = list(cams)
+    first, n_frames = 40, 11  # frames 40-46 settle the detector's tracking, 47-50 are scored
+    uv = np.full((4, n_frames, 26, 2), np.nan)
+    conf = np.zeros((4, n_frames, 26))
+    for c, name in enumerate(names):
+        det.reset()
+        with VideoReader(pose2sim_demo / "videos" / f"{name}.mp4") as video:
+            for i in range(first + n_frames):
+                r = video.read()
+                assert r is not None, f"{name}.mp4 ended at frame {i}"
+                if i >= first:
+                    k = det.process(Frame(name, r[2], r[1], i))
+                    if k is not None:
+                        uv[c, i - first], conf[c, i - first] = k.uv_px, k.conf
+    swaps = default_components().correct_swaps
+    legs_arms = [k for g in SWAP_GROUPS[:2] for p in g for k in p]
+    cam02 = names.index("cam02")
+    for i in range(7, n_frames):
+        ref, _, sw4 = correct_swaps(list(cams.values()), uv[:, i], conf[:, i], SWAP_GROUPS)
+        assert sw4[cam02, :2].all() and sw4[:, :2].sum() == 2, sw4  # the four views: cam02's legs and arms
+        for other in ("cam01", "cam03", "cam04"):
+            pair = [cam02, names.index(other)]
+            fixed, _, sw = swaps([cams[names[c]] for c in pair], uv[pair, i], conf[pair, i], SWAP_GROUPS, prior=None)
+            assert sw[0, :2].all() and not sw[1, :2].any(), (first + i, other, sw)
+            np.testing.assert_array_equal(fixed[:, legs_arms], ref[pair][:, legs_arms])
