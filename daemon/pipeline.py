@@ -55,6 +55,7 @@ log = logging.getLogger(__name__)
 
 _POLL_S = 0.2  # how often idle stage threads look at their stop flags
 _DEAD_S = 0.5  # live multi-view: a camera silent this long no longer holds frame sets back
+_MAX_ADAPTED = 64  # (camera, frame size) calibrations kept (Pipeline._calibration_at)
 
 
 # ------------------------------------------------------------------ components
@@ -180,6 +181,7 @@ class _FitIn:
     views: dict[str, Any]  # camera -> Keypoints2p5D | None
     trace: Trace
     seq: int
+    calib: dict = field(default_factory=dict)  # camera -> the calibration of its frame in this set
 
 
 @dataclass(frozen=True, slots=True)
@@ -394,6 +396,8 @@ class _CameraWorker:
         # why this camera's source gave up for good (a file that cannot be opened or decoded)
         self.error: str | None = None
         self._final_failure = False
+        self.frame_size: tuple[int, int] | None = None  # (w, h) of the latest frame
+        self.uncalibrated = 0  # frames of a calibrated camera whose size the calibration cannot fit
         self._threads: list[threading.Thread] = []
 
     def prepare(self) -> None:
@@ -506,15 +510,20 @@ class _CameraWorker:
                 self.last_ts = f.timestamp_ns
                 cm = p.calibration.get(self.name)
                 if cm is not None and cm.size_wh != f.size_wh:
-                    p._adapt_calibration(self.name, f.size_wh)
+                    # another size than calibrated (a mode switch, one odd frame): the calibration
+                    # adapted to this size, None where it cannot be (this frame only: the next
+                    # one of a fitting size is calibrated again)
+                    cm = p._calibration_at(self.name, f.size_wh)
+                    if cm is None:
+                        self.uncalibrated += 1
+                self.frame_size = tuple(f.size_wh)
                 fm = getattr(f, "camera_model", None)
                 if fm is not None and tuple(fm.size_wh) != tuple(f.size_wh):
                     # the source still carries the calibration it was opened with: the frame gets
-                    # the one the pipeline uses (adapted), or, where that was refused, the field of
+                    # the one of its size (adapted), or, where that was refused, the field of
                     # view's — the refused K put the person 4x too far away on a 270x480 copy of a
                     # 1080p view
-                    f = dataclasses.replace(f, camera_model=p.calibration.get(self.name)
-                                            or p._uncalibrated(self.name, f.size_wh))
+                    f = dataclasses.replace(f, camera_model=cm or p._uncalibrated(self.name, f.size_wh))
                 backoff = 0.1  # frames flow again
                 now = time.monotonic_ns()
                 self.frames += 1
@@ -585,7 +594,7 @@ class _CameraWorker:
         df, dr = getattr(self, "_driver", (0, 0))
         return {"frames": self.frames, "failures": failures + df, "reconnects": reconnects + dr,
                 "up": self.up, "ended": self.ended, "drops": self.pipe._sync_box.drops.get(self.name, 0),
-                "error": self.error}
+                "error": self.error, "uncalibrated_frames": self.uncalibrated}
 
     @property
     def alive(self) -> bool:
@@ -656,8 +665,11 @@ class Pipeline:
         self._jump_frame: str | None = None
         self._jumps = 0  # keypoints held out by the jump gate
         self._swap_prior: tuple[int, np.ndarray] | None = None  # (t_ns, (26, 3) world, NaN unseen)
+        # the rig as calibrated, never changed by the frames: a frame of another size gets a
+        # model adapted from it (_calibration_at), so one odd frame costs no camera its calibration
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
-        self._calib_lock = threading.Lock()
+        self._calib_lock = threading.Lock()  # writers of _adapted (readers take the dict as it is)
+        self._adapted: dict = {}  # (camera, (w, h)) -> the calibration adapted to it, None: it cannot be
         self._nonfinite_kp3d = 0
         self.workers = {c.name: _CameraWorker(self, c, self.calibration.get(c.name)) for c in cfg.cameras}
         self._src_alive = set(self.workers)
@@ -689,26 +701,46 @@ class Pipeline:
             raise MocapError("no calibration loader available")
         return self._match_calibration(self.comp.load_calibration(path))
 
-    def _adapt_calibration(self, name: str, size_wh: tuple[int, int]) -> None:
-        """A camera delivers frames of another size than it was calibrated at: adapt the
-        calibration once (resolution change or a small crop, CameraModel.for_image_size);
-        if that is impossible, say so and use the camera uncalibrated (FOV, no extrinsics)."""
+    def _calibration_at(self, name: str, size_wh: tuple[int, int]):
+        """Camera ``name``'s calibration for frames of ``size_wh``, or None (uncalibrated, or
+        a size it cannot fit: FOV, no extrinsics, for those frames only). Another size than
+        calibrated is adapted once per size (resolution change or a small crop,
+        CameraModel.for_image_size), always from the calibration itself: a switch there and back
+        gives the calibration again, not a copy of a copy with its rounding."""
+        cm = self.calibration.get(name)
+        size = (int(size_wh[0]), int(size_wh[1]))
+        if cm is None or tuple(cm.size_wh) == size:
+            return cm
+        key = (name, size)
+        adapted = self._adapted  # replaced, never changed: a consistent snapshot without the lock
+        if key in adapted:
+            return adapted[key]
         with self._calib_lock:
-            cm = self.calibration.get(name)
-            if cm is None or cm.size_wh == tuple(size_wh):
-                return
-            try:
-                new = cm.for_image_size(size_wh)
-            except ValueError as e:
-                log.error("calibration of camera %s does not fit its frames (%s): using it uncalibrated", name, e)
-                new = None
-            calib = dict(self.calibration)  # readers keep a consistent snapshot
-            if new is None:
-                calib.pop(name)
-            else:
-                log.info("camera %s: calibration %dx%d adapted to %dx%d frames", name, *cm.size_wh, *size_wh)
-                calib[name] = new
-            self.calibration = calib
+            if key not in self._adapted:
+                try:
+                    new = cm.for_image_size(size)
+                    log.info("camera %s: calibration %dx%d adapted to %dx%d frames", name, *cm.size_wh, *size)
+                except ValueError as e:  # said once per size, not per frame
+                    log.error("calibration of camera %s does not fit its frames of %dx%d (%s): those are used "
+                              "uncalibrated, frames of a size it fits keep it", name, *size, e)
+                    new = None
+                adapted = dict(self._adapted)
+                if len(adapted) >= _MAX_ADAPTED:  # a stream of odd sizes (corrupt frames) stays bounded
+                    del adapted[next(iter(adapted))]
+                adapted[key] = new
+                self._adapted = adapted
+            return self._adapted[key]
+
+    def calibration_in_use(self) -> dict:
+        """Each calibrated camera's calibration as its latest frame used it (adapted to that
+        frame's size; left out where that size cannot be calibrated)."""
+        out = {}
+        for n, cm in self.calibration.items():
+            size = self.workers[n].frame_size if n in self.workers else None
+            cm = cm if size is None else self._calibration_at(n, size)
+            if cm is not None:
+                out[n] = cm
+        return out
 
     def _match_calibration(self, cams: dict) -> dict:
         if not cams:
@@ -726,7 +758,8 @@ class Pipeline:
 
     @property
     def multiview(self) -> bool:
-        """Two or more calibrated cameras: triangulate and fit in the world frame."""
+        """Two or more calibrated cameras: triangulate and fit in the world frame. A property of
+        the rig, not of the frames: a set triangulates the views whose frames are calibrated."""
         return len(self.calibration) >= 2
 
     def add_frame_listener(self, fn: Callable) -> None:
@@ -1035,18 +1068,21 @@ class Pipeline:
                       min(v.trace.pick_ns for v in present.values()))
         ts = min(v.frame.timestamp_ns for v in present.values())
         kps = {k: v.kp for k, v in present.items()}
+        # each view with the calibration of its own frame's size (the camera worker may already
+        # be at another size); a view whose frame is uncalibrated is left out: not triangulated
+        calib = {k: cm for k, v in present.items() if (cm := self._calibration_at(k, v.frame.size_wh)) is not None}
         min_kp = self.cfg.filter.min_tracked_keypoints
         thr = self.cfg.fitting.min_conf
         good = {k: kp for k, kp in kps.items() if kp is not None and _n_good(kp.conf, thr) >= min_kp}
         kp3d = None
         try:
-            calibrated = [k for k in good if k in self.calibration]
+            calibrated = [k for k in good if k in calib]
             if self.multiview and len(calibrated) >= 2:
-                kp3d = self._triangulate({k: good[k] for k in calibrated}, ts, seq)
+                kp3d = self._triangulate({k: good[k] for k in calibrated}, calib, ts, seq)
                 if kp3d is not None and _n_good(kp3d.conf, thr) < min_kp:
                     kp3d = None
             if kp3d is None and good:
-                kp3d = self._lift_best(good, present, ts, seq)
+                kp3d = self._lift_best(good, present, calib, ts, seq)
         except Exception as e:
             _stage_error("fusion", e)
             kp3d = None
@@ -1081,15 +1117,15 @@ class Pipeline:
         self.metrics.stage("fusion", dt)
         if kp3d is not None and self._recorder is not None:
             self._recorder.put("write_keypoints3d", kp3d)
-        item = _FitIn(ts, kp3d, {n: kps.get(n) for n in self.workers}, trace, seq)
+        item = _FitIn(ts, kp3d, {n: kps.get(n) for n in self.workers}, trace, seq, calib)
         try:
             self._fit_box.put(item)
         except Closed:
             pass
 
-    def _triangulate(self, kps: dict[str, Keypoints2p5D], ts: int, seq: int) -> Keypoints3D | None:
+    def _triangulate(self, kps: dict[str, Keypoints2p5D], calib: dict, ts: int, seq: int) -> Keypoints3D | None:
         names = list(kps)
-        cams = [self.calibration[n] for n in names]
+        cams = [calib[n] for n in names]
         uv = np.stack([kps[n].uv_px for n in names])
         conf = np.stack([kps[n].conf for n in names])
         if self.comp.correct_swaps is not None and len(names) >= 2:
@@ -1130,8 +1166,8 @@ class Pipeline:
         uv_conf = None if kp3d.uv_conf is None else np.where(far[None], 0.0, kp3d.uv_conf)
         return dataclasses.replace(kp3d, conf=np.where(far, 0.0, kp3d.conf), uv_conf=uv_conf)
 
-    def _camera_model(self, name: str, view: _View):
-        cm = self.calibration.get(name)
+    def _camera_model(self, name: str, view: _View, calib: dict):
+        cm = calib.get(name)
         if cm is None:  # (a frame carries a model of its own size: the camera worker sees to it)
             cm = getattr(view.frame, "camera_model", None)
         if cm is None:
@@ -1149,15 +1185,15 @@ class Pipeline:
             cm = self._fov_models[key] = CameraModel.from_fov(name, key[1], self.workers[name].cfg.hfov_deg)
         return cm
 
-    def _lift_best(self, good: dict, present: dict, ts: int, seq: int) -> Keypoints3D:
+    def _lift_best(self, good: dict, present: dict, calib: dict, ts: int, seq: int) -> Keypoints3D:
         # best single view: most confident keypoints, then the highest total confidence
         name = max(good, key=lambda k: (_n_good(good[k].conf, self.cfg.fitting.min_conf), float(good[k].conf.sum()), k))
-        cm = self._camera_model(name, present[name])
+        cm = self._camera_model(name, present[name], calib)
         det = self.workers[name].detector if name in self.workers else None
         kp3 = self.comp.lift(good[name], cm, scale_m=self.cfg.model.stature_m,
                              depth_m=getattr(present[name].frame, "depth_m", None),
                              depth_unit=getattr(det, "depth_unit", "pixels"))
-        if self.multiview and name in self.calibration:
+        if self.multiview and name in calib:
             # keep the world frame while the other views are missing
             kp3 = dataclasses.replace(kp3, xyz_m=cm.cam_to_world(kp3.xyz_m), frame="world")
         if kp3.uv_px is None:
@@ -1166,11 +1202,12 @@ class Pipeline:
         return dataclasses.replace(kp3, timestamp_ns=ts, seq=seq)
 
     # -- fitting, filter, tracking, publish ---------------------------------
-    def _fit_cameras(self, kp3d: Keypoints3D) -> dict:
+    def _fit_cameras(self, kp3d: Keypoints3D, calib: dict) -> dict:
+        """The fit's cameras: the models the set's views were fused with (their frames' sizes)."""
         if kp3d.frame == "world":
-            return {n: self.calibration[n] for n in kp3d.cameras if n in self.calibration}
+            return {n: calib[n] for n in kp3d.cameras if n in calib}
         name = kp3d.frame.split(":", 1)[-1]
-        cm = self.calibration.get(name)
+        cm = calib.get(name)
         if cm is None:
             return {}
         return {name: cm.with_pose(np.eye(3), np.zeros(3))}
@@ -1197,7 +1234,7 @@ class Pipeline:
                     self._pose_filter.reset()
                     self._pose_filter_q = None
                 try:
-                    pose = self.fitter.fit(kp3d, self._fit_cameras(kp3d) or None)
+                    pose = self.fitter.fit(kp3d, self._fit_cameras(kp3d, item.calib) or None)
                 except Exception as e:
                     _stage_error("fitting", e)
                     pose = None

@@ -155,7 +155,7 @@ class ReplayRun:
     summary: dict  # metrics.summary(): {stage: {p50, p99, count}}
     recording: Path | None = None
     extra: dict = field(default_factory=dict)
-    calibration: dict = field(default_factory=dict)  # as used: adapted to the frames' sizes
+    calibration: dict = field(default_factory=dict)  # as the last frames used it: adapted to their sizes
 
     @property
     def frames(self) -> int:
@@ -407,7 +407,7 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
                      getattr(pipe, "recording_file", None),
                      {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete,
                       "skipped": skipped, **timing},
-                     dict(pipe.calibration))
+                     pipe.calibration_in_use())
 
 
 def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
