@@ -29,11 +29,13 @@ class FakeRig:
     """Shared state of fake cameras: which are unplugged, per-frame meta flags."""
 
     def __init__(self, fps: float = 200.0, n_frames: int | None = None, file_time: bool = False, meta_fn=None,
-                 timeline: dict[str, float] | None = None):
+                 timeline: dict[str, float] | None = None, size_fn=None):
         self.fps = fps
         self.n_frames = n_frames
         self.file_time = file_time  # timestamps from the frame index (like a video file)
         self.meta_fn = meta_fn or (lambda cam, seq: {})
+        # (camera, seq) -> (w, h) of that frame: a mode switch, one odd-sized frame
+        self.size_fn = size_fn or (lambda cam, seq: (W, H))
         self.unplugged: set[str] = set()
         # like files played in real time: each camera on its own timeline that starts
         # this many seconds late, frames paced and carrying meta["pts_ns"]
@@ -81,7 +83,8 @@ class FakeCamera:
             delay = (self._t0 + pts - time.monotonic_ns()) / 1e9
             if delay > 0:
                 time.sleep(min(delay, timeout))
-            f = Frame(self.name, np.full((H, W, 3), self.seq % 256, np.uint8), self._t0 + pts, seq=self.seq,
+            w, h = self.rig.size_fn(self.name, self.seq)
+            f = Frame(self.name, np.full((h, w, 3), self.seq % 256, np.uint8), self._t0 + pts, seq=self.seq,
                       meta={"pts_ns": pts, **self.rig.meta_fn(self.name, self.seq)})
             self.seq += 1
             return f
@@ -98,7 +101,8 @@ class FakeCamera:
             elif delay < -0.05:  # fell behind (slow reader): skip to now, like a sensor
                 self.seq = int((time.monotonic_ns() - self.rig.t0_ns) / period)
                 ts = self.rig.t0_ns + int(self.seq * period)
-        img = np.full((H, W, 3), self.seq % 256, np.uint8)
+        w, h = self.rig.size_fn(self.name, self.seq)
+        img = np.full((h, w, 3), self.seq % 256, np.uint8)
         f = Frame(self.name, img, ts, seq=self.seq, camera_model=self.camera_model,
                   meta=self.rig.meta_fn(self.name, self.seq))
         self.seq += 1

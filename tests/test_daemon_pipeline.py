@@ -691,7 +691,7 @@ def test_status_says_compiling_only_while_the_kernels_are_not_ready():
 
 def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
     """A calibration that does not fit a camera's frames (another aspect: a 270x480 copy of a
-    1088x1920 view) is dropped ("using it uncalibrated"), but the source still carried it on
+    1088x1920 view) is refused ("does not fit its frames"), but the source still carried it on
     each frame and the lifting took that K: the person came out 4x too far away. Now the
     lifting and the frames get the field-of-view model of the real frame size."""
     import dataclasses
@@ -721,6 +721,97 @@ def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
         assert used.size_wh == (W, H) and not np.allclose(used.K, wrong.K)
         np.testing.assert_allclose(used.K, fov.K)
     assert seen[-1] is seen[-2]  # one model for the camera, not one built per frame
+
+
+def _run_with_frame_sizes(size_fn, n_frames):
+    """Two calibrated cameras, cam1's frames of ``size_fn(seq)``, replayed losslessly: what
+    each set was triangulated with ({frame seq: {camera: model}}), the lifted sets' models
+    ({frame seq: model}), the results and the pipeline."""
+    names = ["cam0", "cam1"]
+    rig = FakeRig(fps=50, n_frames=n_frames, file_time=True,
+                  size_fn=lambda cam, seq: size_fn(seq) if cam == "cam1" else (W, H))
+    tri, lifted, results = {}, {}, []
+
+    def seq_of(uv):  # FakeDetector: the pattern moved by 0.01 px per frame
+        return round((float(uv[0, 0]) - BASE_UV[0, 0]) / 0.01)
+
+    def triangulate(cams, uv, conf, min_views=2, **kw):
+        tri[seq_of(uv[0])] = {c.name: c for c in cams}
+        return fake_triangulate(cams, uv, conf, min_views)
+
+    def lift(kp, camera, **kw):
+        if kp.camera != "warm-up":
+            lifted[seq_of(kp.uv_px)] = camera
+        return fake_lift(kp, camera, **kw)
+
+    comp = make_components(rig, [FakeSink(queue_len=1000)], FakeFitter(), calibration_for(names))
+    comp.triangulate, comp.lift = triangulate, lift
+    pipe = Pipeline(config(2, calibrated=True), comp, lossless=True, on_result=results.append)
+    pipe.start()
+    try:
+        assert pipe.wait_done(10)
+    finally:
+        pipe.stop(2)
+    assert len(results) == n_frames
+    return pipe, tri, lifted, results
+
+
+def test_one_frame_the_calibration_cannot_fit_costs_the_camera_only_that_frame(caplog):
+    """One frame of another aspect (a webcam glitch, a corrupt frame in a recording): that
+    frame is uncalibrated (its own FOV model, not triangulated with the wrong K). Before, the
+    camera's calibration was dropped for good, and with it the triangulation (multiview) for
+    the rest of the run."""
+    calib = calibration_for(["cam0", "cam1"])
+    with caplog.at_level("INFO"):
+        pipe, tri, lifted, results = _run_with_frame_sizes(lambda seq: (W * 3, H) if seq in (5, 9) else (W, H), 15)
+    assert sorted(tri) == [s for s in range(15) if s not in (5, 9)]  # the others: both views
+    for models in tri.values():
+        assert set(models) == {"cam0", "cam1"}
+        np.testing.assert_array_equal(models["cam1"].K, calib["cam1"].K)
+    for seq in (5, 9):  # the odd frame's set: lifted, with the model of that frame's size
+        assert lifted[seq].size_wh == (W * 3, H)
+    assert results[-1].kp3d.frame == "world" and results[-1].kp3d.cameras == ("cam0", "cam1")
+    assert pipe.multiview and set(pipe.calibration) == {"cam0", "cam1"}
+    assert set(pipe.calibration_in_use()) == {"cam0", "cam1"}  # what replay reports
+    assert pipe.stats()["cameras"]["cam1"]["uncalibrated_frames"] == 2
+    assert caplog.text.count("does not fit its frames") == 1  # said once for the size, not per frame
+
+
+def test_a_resolution_switch_and_back_gives_the_calibration_itself_again():
+    """A camera switched to another resolution and back (twice): each frame is triangulated
+    with the model of its own size, and back at the calibrated size that is the calibration
+    itself: adapting a copy of a copy piled up rounding (K off by 1e-14 after one round trip)."""
+    calib = calibration_for(["cam0", "cam1"])["cam1"]
+
+    def size(seq):
+        return {1: (48, 36), 3: (80, 60)}.get(seq // 4, (W, H))
+
+    pipe, tri, _, _ = _run_with_frame_sizes(size, 24)
+    assert sorted(tri) == list(range(24))
+    for seq, models in tri.items():
+        want = calib.for_image_size(size(seq))
+        assert models["cam1"].size_wh == size(seq), seq
+        np.testing.assert_array_equal(models["cam1"].K, want.K)
+        np.testing.assert_array_equal(models["cam1"].R, calib.R)
+    assert tri[23]["cam1"] is pipe.calibration["cam1"]
+
+
+def test_an_adaptable_size_is_adapted_from_the_calibration_not_from_the_last_adaptation():
+    """Frames a few columns short (a crop: K kept), then half the resolution of the calibrated
+    size (K scaled): each of those frames is triangulated with the calibration adapted to its
+    size. Adapted from the cropped model instead, the scale was refused (63x48 -> 48x36 is no
+    resolution change) and the camera lost its calibration."""
+    calib = calibration_for(["cam0", "cam1"])["cam1"]
+
+    def size(seq):
+        return (W - 1, H) if seq < 6 else (W * 3 // 4, H * 3 // 4)
+
+    _, tri, _, _ = _run_with_frame_sizes(size, 14)
+    assert sorted(tri) == list(range(14))
+    for seq, models in tri.items():
+        assert models["cam1"].size_wh == size(seq), seq
+        np.testing.assert_array_equal(models["cam1"].K, calib.for_image_size(size(seq)).K)
+    np.testing.assert_allclose(tri[13]["cam1"].K[0, 0], 0.75 * calib.K[0, 0])
 
 
 @pytest.mark.parametrize("lossless", [True, False])

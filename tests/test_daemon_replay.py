@@ -186,7 +186,8 @@ def test_replay_feeds_the_preview_page_frames_with_their_camera_and_poses(tmp_pa
 
 def test_calibration_made_at_another_size_is_adapted_to_the_frames(tmp_path):
     """The Pose2Sim rig was calibrated 1088 px wide, its videos are 1080: K is kept, the
-    size follows the frames (a small crop); a calibration that cannot fit is dropped, loudly."""
+    size follows the frames (a small crop); a calibration that cannot fit is not used for them,
+    loudly (the run's calibration, as its last frames used it, leaves it out)."""
     from daemon_fakes import H, W
 
     rig = FakeRig(fps=60, n_frames=10, file_time=True)
