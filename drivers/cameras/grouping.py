@@ -14,7 +14,8 @@ Frames that arrive after their set was emitted are dropped and counted
 its camera was a gap, within that set's window. A tolerance of a frame period or more
 still groups every frame (each set takes one frame per camera). Each camera keeps at most
 ``max_pending`` frames
-(oldest dropped, counted in ``stats["overflow"]``).
+(oldest dropped, counted in ``stats["overflow"]``). ``forget(camera)`` starts that camera
+afresh after its clock jumped.
 """
 
 from __future__ import annotations
@@ -139,6 +140,16 @@ class FrameGrouper:
                     self.stats["gaps"] += len(fs.gaps)
                 out.append(fs)
         return out
+
+    def forget(self, camera: str) -> None:
+        """``camera``'s clock jumped (the pipeline followed it back, or past a bad stamp): drop
+        its queued frames, which are on the old clock, and every camera's decisions, which were
+        taken on a timeline that no longer holds (a bad stamp far ahead, grouped as a set of its
+        own, had made every later frame of the other cameras "late")."""
+        with self._lock:
+            if camera in self._q:
+                self._q[camera].clear()
+            self._decided = dict.fromkeys(self.names)
 
     def flush(self) -> list[FrameSet]:
         """Emit everything pending now, gaps and all (end of a replay)."""
