@@ -55,6 +55,14 @@ log = logging.getLogger(__name__)
 
 _POLL_S = 0.2  # how often idle stage threads look at their stop flags
 _DEAD_S = 0.5  # live multi-view: a camera silent this long no longer holds frame sets back
+# frame timing (docs/architecture.md, "Daemon, frame order"): a frame stamped this far ahead
+# of its camera's last one waits for the next, which says whether the time really jumped (a
+# gap) or that one stamp was bad
+HOLD_JUMP_NS = 1_000_000_000
+# frames that stay behind their camera's last one for this long on its own clock, and at least
+# this many: its clock went back, or the frame they are behind was stamped wrong; followed again
+REANCHOR_NS = 500_000_000
+REANCHOR_FRAMES = 3
 
 
 # ------------------------------------------------------------------ components
@@ -157,6 +165,7 @@ class Trace:
     live_clock: bool
     stages_ms: dict[str, float] = field(default_factory=dict)
     pick_ns: int = 0  # when perception took it
+    epoch: int = 0  # the pipeline's clock epoch (Pipeline._clock_jumped) it belongs to
 
     @property
     def start_ns(self) -> int:
@@ -389,7 +398,16 @@ class _CameraWorker:
         self.up = False
         self.ended = False
         self.last_frame_mono = 0.0
+        # frame order (_order): the last delivered timestamp, a frame held after a jump ahead,
+        # the frames behind since the last delivered one ([first ts, latest ts, count])
         self.last_ts: int | None = None
+        self._held: tuple | None = None
+        self._behind_run: list | None = None
+        self._reopened = False
+        self._src_reconnects = 0
+        self.out_of_order = 0  # frames dropped for their timestamp
+        self.reanchors = 0  # times this camera's clock was followed back (or past a bad stamp)
+        self._episodes = 0
         self.detector = None
         # why this camera's source gave up for good (a file that cannot be opened or decoded)
         self.error: str | None = None
@@ -446,6 +464,8 @@ class _CameraWorker:
                             self.reconnects += 1
                             log.info("camera %s: reconnected", self.name)
                         opened_once = True
+                        self._reopened = True  # a new connection: its clock may have restarted
+                        self._src_reconnects = self._driver_reconnects()
                     except Exception as e:  # DeviceError, or anything a driver raises: retry
                         self.failures += 1
                         self.up = False
@@ -480,6 +500,8 @@ class _CameraWorker:
                         log.warning("camera %s: read failed (%s); reconnecting", self.name, e)
                     else:
                         _stage_error(f"camera {self.name} read", e)
+                    if not self._release_held():
+                        break
                     self._close_src()
                     p._stop_intake.wait(backoff)  # bounded back-off: no spin on a failing device
                     backoff = min(backoff * 2, self.cfg.reconnect_max_s)
@@ -487,6 +509,7 @@ class _CameraWorker:
                 if f is None:
                     if self.ended or getattr(self.src, "at_end", False) or getattr(self.src, "eof", False):
                         self.ended = True
+                        self._release_held()
                         log.info("camera %s: end of stream after %d frames", self.name, self.frames)
                         break
                     if time.monotonic() - self.last_frame_mono > self.cfg.read_timeout_s:
@@ -500,39 +523,12 @@ class _CameraWorker:
                     # recorded timing shows it in e2e, as a live camera's backlog would
                     due_ns = f.timestamp_ns
                     f = dataclasses.replace(f, timestamp_ns=int(f.meta["pts_ns"]))
-                if self.last_ts is not None and f.timestamp_ns <= self.last_ts:  # a driver must never go back in time
-                    log.debug("camera %s: frame out of order dropped", self.name)
-                    continue
-                self.last_ts = f.timestamp_ns
-                cm = p.calibration.get(self.name)
-                if cm is not None and cm.size_wh != f.size_wh:
-                    p._adapt_calibration(self.name, f.size_wh)
-                fm = getattr(f, "camera_model", None)
-                if fm is not None and tuple(fm.size_wh) != tuple(f.size_wh):
-                    # the source still carries the calibration it was opened with: the frame gets
-                    # the one the pipeline uses (adapted), or, where that was refused, the field of
-                    # view's — the refused K put the person 4x too far away on a 270x480 copy of a
-                    # 1080p view
-                    f = dataclasses.replace(f, camera_model=p.calibration.get(self.name)
-                                            or p._uncalibrated(self.name, f.size_wh))
-                backoff = 0.1  # frames flow again
-                now = time.monotonic_ns()
-                self.frames += 1
-                self.up = True
-                self.last_frame_mono = time.monotonic()
-                p._frame_arrived()
-                if due_ns is not None:
-                    trace = Trace(due_ns, now, True)
-                else:
-                    trace = Trace(f.timestamp_ns, now, abs(now - f.timestamp_ns) < 5_000_000_000)
-                p._skew_gate(self.name, f.timestamp_ns)
-                try:
-                    p._sync_box.put(self.name, (f, trace))
-                except Closed:
+                n = self._driver_reconnects()
+                if n != self._src_reconnects:  # the driver reconnected on its own
+                    self._src_reconnects, self._reopened = n, True
+                if not all(self._emit(*fd) for fd in self._order(f, due_ns)):
                     break
-                p._dispatch.offer(f"frame:{self.name}", f)
-                if p._recorder is not None and p.cfg.recording.frames:
-                    p._recorder.put("write_frame", f)
+                backoff = 0.1  # frames flow again
         finally:
             self._close_src()
             self.up = False
@@ -542,6 +538,118 @@ class _CameraWorker:
             except Closed:
                 pass
             p._source_done(self.name)
+
+    # -- frame order --------------------------------------------------------
+    def _driver_reconnects(self) -> int:
+        st = getattr(self.src, "stats", None)
+        n = st.get("reconnects", 0) if isinstance(st, dict) else getattr(st, "reconnects", 0)
+        return n if isinstance(n, int) else 0
+
+    def _order(self, f, due_ns) -> list[tuple]:
+        """The frames (with their due times) to deliver now that ``f`` was read: a camera's
+        frames go on in time order, and one bad stamp or a clock that jumped does not blind
+        it (docs/architecture.md, "Daemon, frame order")."""
+        ts = f.timestamp_ns
+        out = []
+        if self._reopened:  # a new connection may start a new clock: followed from its first frame
+            self._reopened = False
+            out = [self._held] if self._held is not None else []
+            last = self._held[0].timestamp_ns if self._held is not None else self.last_ts
+            self._held = self._behind_run = None
+            if last is not None and ts <= last:
+                log.info("camera %s: reopened %.3f s behind its last frame: following its clock",
+                         self.name, (last - ts) / 1e9)
+                self.reanchors += 1
+                self.pipe._clock_jumped(self.name)
+            self.last_ts = ts
+            return [*out, (f, due_ns)]
+        if self._held is not None:
+            held_ts = self._held[0].timestamp_ns
+            if ts > held_ts:  # the camera's time did jump ahead: the held frame goes first
+                out.append(self._held)
+                self.last_ts, self._held = held_ts, None
+            elif ts > self.last_ts:  # the frames go on from before it: its stamp was bad
+                self._held = None
+                self.out_of_order += 1
+                self._warn("camera %s: a frame stamped %.3f s ahead of the next one dropped", self.name,
+                           (held_ts - ts) / 1e9)
+        last = self.last_ts
+        if last is not None and ts <= last:
+            run = self._behind_run
+            if run is None:
+                run = self._behind_run = [ts, ts, 0]
+                self._warn("camera %s: frame stamped %.3f s before the last one dropped (out of order)",
+                           self.name, (last - ts) / 1e9)
+            run[1], run[2] = max(run[1], ts), run[2] + 1
+            if run[2] < REANCHOR_FRAMES or run[1] - run[0] < REANCHOR_NS:
+                self.out_of_order += 1  # an isolated frame (or not yet enough of them) is dropped
+                return out
+            # behind for a stretch of the camera's own time (data time: a replay decides alike
+            # at any speed): its clock went back, or the frame they are behind was bad
+            log.warning("camera %s: %d frames dropped %.3f s behind its last one over %.2f s: its clock "
+                        "jumped back or that frame's stamp was bad; following its clock again",
+                        self.name, run[2] - 1, (last - ts) / 1e9, (run[1] - run[0]) / 1e9)
+            if self._held is not None:
+                self.out_of_order += 1
+                self._held = None
+            self.reanchors += 1
+            self.pipe._clock_jumped(self.name)
+        elif last is not None and ts - last > HOLD_JUMP_NS:
+            self._held = (f, due_ns)
+            return out
+        self._behind_run = None
+        self.last_ts = ts
+        out.append((f, due_ns))
+        return out
+
+    def _warn(self, msg: str, *args) -> None:
+        """One line per episode (a dropped stamp, a run of frames behind), and no log spin."""
+        self._episodes += 1
+        n = self._episodes
+        log.log(logging.WARNING if n <= 5 or n % 100 == 0 else logging.DEBUG, msg, *args)
+
+    def _release_held(self) -> bool:
+        """A frame held after a jump ahead goes on when nothing can contradict it any more (end
+        of stream, the source failed); False when the pipeline is closing."""
+        held, self._held = self._held, None
+        if held is None:
+            return True
+        self.last_ts = held[0].timestamp_ns
+        return self._emit(*held)
+
+    def _emit(self, f, due_ns: int | None) -> bool:
+        """Deliver one frame in order to sync (and listeners, recorder); False once closed."""
+        p = self.pipe
+        cm = p.calibration.get(self.name)
+        if cm is not None and cm.size_wh != f.size_wh:
+            p._adapt_calibration(self.name, f.size_wh)
+        fm = getattr(f, "camera_model", None)
+        if fm is not None and tuple(fm.size_wh) != tuple(f.size_wh):
+            # the source still carries the calibration it was opened with: the frame gets
+            # the one the pipeline uses (adapted), or, where that was refused, the field of
+            # view's — the refused K put the person 4x too far away on a 270x480 copy of a
+            # 1080p view
+            f = dataclasses.replace(f, camera_model=p.calibration.get(self.name)
+                                    or p._uncalibrated(self.name, f.size_wh))
+        now = time.monotonic_ns()
+        self.frames += 1
+        self.up = True
+        self.last_frame_mono = time.monotonic()
+        p._frame_arrived()
+        if due_ns is not None:
+            trace = Trace(due_ns, now, True)
+        else:
+            trace = Trace(f.timestamp_ns, now, abs(now - f.timestamp_ns) < 5_000_000_000)
+        trace.epoch = p._epoch
+        p._skew_gate(self.name, f.timestamp_ns)
+        try:
+            p._sync_box.put(self.name, (f, trace))
+        except Closed:
+            return False
+        p._dispatch.offer(f"frame:{self.name}", f)
+        if p._recorder is not None and p.cfg.recording.frames:
+            p._recorder.put("write_frame", f)
+        return True
 
     # -- perception (fed by the coordinator, one frame of a set at a time) --
     def _perceive(self) -> None:
@@ -585,7 +693,7 @@ class _CameraWorker:
         df, dr = getattr(self, "_driver", (0, 0))
         return {"frames": self.frames, "failures": failures + df, "reconnects": reconnects + dr,
                 "up": self.up, "ended": self.ended, "drops": self.pipe._sync_box.drops.get(self.name, 0),
-                "error": self.error}
+                "out_of_order": self.out_of_order, "reanchors": self.reanchors, "error": self.error}
 
     @property
     def alive(self) -> bool:
@@ -669,6 +777,12 @@ class Pipeline:
         self._skew_latest: dict[str, int] = {}
         self._skew_finished: set[str] = set()
         self._arrival: dict[str, float] = {}
+        # clock epochs: each time a camera's clock is followed back (or past a bad stamp), the
+        # stages that keep time (grouper, filters, gates, tracking) start afresh on it
+        self._epoch = 0
+        self._epoch_cams: list[str] = []  # the camera of each epoch after the first
+        self._fusion_epoch = 0
+        self._fit_epoch = 0
         self._fit_box: Mailbox = Mailbox("fit", lossless=lossless)
         self._threads: list[threading.Thread] = []
         self.fitter = None
@@ -866,6 +980,22 @@ class Pipeline:
             self._skew_finished.add(name)
             self._skew_cv.notify_all()
 
+    def _clock_jumped(self, name: str) -> None:
+        """Camera ``name`` is followed on a clock that went back (or past a bad stamp far
+        ahead): its next frames, and every set and value after them, belong to a new epoch."""
+        with self._lock:
+            self._epoch_cams.append(name)
+            self._epoch += 1
+
+    @staticmethod
+    def _lose_track(tracking: TrackingState) -> None:
+        """Time is not continuous across a clock epoch: what a tracking state holds counts as
+        lost, so whatever restarts on a loss (fitter, filters) restarts, and the next good frame
+        is a reacquisition."""
+        if tracking.state not in (None, "lost"):
+            tracking.state = "lost"
+            tracking.losses += 1
+
     def _source_done(self, name: str) -> None:
         with self._lock:
             self._src_alive.discard(name)
@@ -879,6 +1009,7 @@ class Pipeline:
         latest: dict[str, int] = {}
         finished: set[str] = set()
         seq = 0
+        epoch = 0
         wait_s = _POLL_S if self._grouper is None else max(self.cfg.rig.max_set_wait_ms * 0.25e-3, 0.002)
         try:
             while True:
@@ -897,6 +1028,16 @@ class Pipeline:
                     sets = [{cam: v} for cam, v in frames.items()]
                 else:
                     try:
+                        new = max((tr.epoch for _, tr in frames.values()), default=epoch)
+                        if new > epoch:  # a camera's clock jumped: the grouper forgets its old time
+                            for jumped in self._epoch_cams[epoch:new]:
+                                forget = getattr(self._grouper, "forget", None)
+                                if forget is not None:
+                                    forget(jumped)
+                                for k in [k for k in pending if k[0] == jumped]:
+                                    del pending[k]
+                                latest.pop(jumped, None)
+                            epoch = new
                         for cam, (f, tr) in frames.items():
                             pending[(cam, f.seq)] = (f, tr)
                             latest[cam] = f.timestamp_ns
@@ -911,6 +1052,8 @@ class Pipeline:
                         sets = []
                 for st in sets:
                     seq += 1
+                    for _, tr in st.values():  # what leaves after a jump is of the new epoch
+                        tr.epoch = max(tr.epoch, epoch)
                     self._set_box.put((seq, st))
             if self._grouper is not None and not self._abort.is_set():
                 for st in self._poll_sets(pending, latest, finished, final=True):
@@ -1032,7 +1175,13 @@ class Pipeline:
         trace = min((v.trace for v in present.values()), key=lambda t: t.start_ns)
         trace = Trace(trace.capture_ns, trace.read_ns, trace.live_clock,
                       {"perception": max(v.trace.stages_ms.get("perception", 0.0) for v in present.values())},
-                      min(v.trace.pick_ns for v in present.values()))
+                      min(v.trace.pick_ns for v in present.values()), max(v.trace.epoch for v in present.values()))
+        if trace.epoch > self._fusion_epoch:  # a camera's clock jumped: nothing here holds its old time
+            self._fusion_epoch = trace.epoch
+            self._lose_track(self._kp_tracking)  # the keypoint filter restarts
+            if self._jump_gate is not None:
+                self._jump_gate.reset()
+            self._swap_prior = None
         ts = min(v.frame.timestamp_ns for v in present.values())
         kps = {k: v.kp for k, v in present.items()}
         min_kp = self.cfg.filter.min_tracked_keypoints
@@ -1191,6 +1340,9 @@ class Pipeline:
             t0 = time.perf_counter()
             pose = None
             kp3d = item.kp3d
+            if item.trace.epoch > self._fit_epoch:  # a camera's clock jumped: fitter and filter restart
+                self._fit_epoch = item.trace.epoch
+                self._lose_track(self.tracking)
             if kp3d is not None and _n_good(kp3d.conf, thr) >= min_kp:
                 if self.tracking.lost_at(item.timestamp_ns):
                     self.fitter.reset()
@@ -1389,6 +1541,8 @@ class Pipeline:
     # -- stats ------------------------------------------------------------
     def stats(self) -> dict:
         drops = {f"sync:{n}": self._sync_box.drops.get(n, 0) for n in self.workers}
+        # frames dropped for their timestamp (behind their camera's last one, or a bad stamp ahead)
+        drops.update({f"order:{n}": w.out_of_order for n, w in self.workers.items()})
         drops["sets"] = self._set_box.drops  # frame sets perception had no time for
         drops["fusion"] = self._fusion_box.drops
         drops["fit"] = self._fit_box.drops
