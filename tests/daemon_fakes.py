@@ -125,6 +125,29 @@ class GapRig(FakeRig):
         return cam
 
 
+class StampRig(FakeRig):
+    """A FakeRig whose frames carry ``stamp(camera, seq, timestamp_ns) -> timestamp_ns``: a
+    driver's bad stamp, a clock that jumps (``stamp`` may keep state: a live camera skips
+    seq numbers when its reader falls behind)."""
+
+    def __init__(self, stamp, **kw):
+        super().__init__(**kw)
+        self.stamp = stamp
+
+    def open_camera(self, cfg, model=None):
+        import dataclasses
+
+        cam = FakeCamera(self, cfg.name, model)
+        read = cam.read
+
+        def stamped(timeout):
+            f = read(timeout)
+            return f if f is None else dataclasses.replace(f, timestamp_ns=self.stamp(f.camera, f.seq, f.timestamp_ns))
+
+        cam.read = stamped
+        return cam
+
+
 class FakeDetector:
     """uv = a fixed pattern moved by the frame's seq; ``meta`` flags: nan, none."""
 

@@ -735,3 +735,166 @@ def test_lossless_pipeline_makes_its_sinks_lossless(lossless):
     finally:
         pipe.wait_done(5)
         pipe.stop(2)
+
+
+# ------------------------------------------------------------------ frame order
+AHEAD_NS = 1000 * 10**9  # a bad stamp far in the future
+
+
+def _bad_stamps(cam: str, from_seq: int, n: int, shift_ns: int):
+    """A stamp function: ``n`` frames of ``cam`` from ``from_seq`` on (all later ones: n=None)
+    shifted by ``shift_ns``."""
+    hit = []
+
+    def stamp(c, seq, ts):
+        if c == cam and seq >= from_seq and (n is None or len(hit) < n):
+            hit.append(seq)
+            return ts + shift_ns
+        return ts
+
+    return stamp
+
+
+def test_one_frame_stamped_far_ahead_costs_that_frame_only():
+    """One future stamp (a driver's clock glitch) made every later frame of its camera "out of
+    order": dropped at debug level for the rest of the run, the camera still up. Now it waits
+    for the next frame, which shows it was the odd one: it alone is dropped, and counted."""
+    from daemon_fakes import StampRig
+
+    rig = StampRig(_bad_stamps("cam0", 30, 1, AHEAD_NS), fps=100)
+    sink = FakeSink(queue_len=10000)
+    pipe = Pipeline(config(1), make_components(rig, [sink]))
+    pipe.start()
+    try:
+        assert wait_until(lambda: pipe.workers["cam0"].out_of_order == 1, 10)
+        n = len(sink.received)
+        assert wait_until(lambda: len(sink.received) > n + 30, 10)  # poses keep coming
+        st = pipe.stats()
+    finally:
+        assert pipe.stop(3)
+    assert st["drops"]["order:cam0"] == 1 and st["cameras"]["cam0"]["out_of_order"] == 1
+    assert st["cameras"]["cam0"]["reanchors"] == 0
+    assert all(p.timestamp_ns < rig.t0_ns + AHEAD_NS for p in sink.received)  # it never went on
+
+
+@pytest.mark.parametrize("case", ["ahead_burst", "clock_back"])
+def test_a_camera_whose_clock_jumped_is_followed_again(case):
+    """Frames behind their camera's last one for a stretch (REANCHOR_NS of its own clock): a
+    few stamped far ahead went through, or the clock went back. The pipeline follows the
+    camera's clock again, and the stages that keep time (the keypoint filter, held at its
+    future time, answered every later frame with its old output) start afresh."""
+    from daemon_fakes import StampRig
+
+    from mocapd.daemon.pipeline import REANCHOR_NS
+
+    stamp = (_bad_stamps("cam0", 30, 3, AHEAD_NS) if case == "ahead_burst"
+             else _bad_stamps("cam0", 30, None, -10 * 10**9))
+    rig = StampRig(stamp, fps=100)
+    sink = FakeSink(queue_len=10000)
+    pipe = Pipeline(config(1, filter={"enabled": True, "target": "keypoints"}), make_components(rig, [sink]))
+    pipe.start()
+    try:
+        assert wait_until(lambda: pipe.workers["cam0"].out_of_order > 0, 10)
+        assert wait_until(lambda: pipe.workers["cam0"].reanchors == 1, 10)
+        n = len(sink.received)
+        assert wait_until(lambda: len(sink.received) > n + 20, 10)
+        st = pipe.stats()["cameras"]["cam0"]
+    finally:
+        assert pipe.stop(3)
+    assert st["reanchors"] == 1 and st["out_of_order"] >= 3 and st["up"]
+    ts = [p.timestamp_ns for p in sink.received]
+    back = [i for i in range(1, len(ts)) if ts[i] < ts[i - 1]]
+    assert len(back) == 1  # time went back once, where the camera's clock was followed again
+    after = sink.received[back[0]:]
+    assert after[0].tracking == "reacquired" and len(after) > 20
+    assert len({tuple(p.trans_m) for p in after}) > 10  # the filter follows the person again
+    # the frames dropped before: behind by the jump, over at least the bound of its own time
+    assert st["out_of_order"] * 10_000_000 >= REANCHOR_NS * 0.9
+
+
+def test_a_camera_reopened_on_a_restarted_clock_is_followed_at_once():
+    """A device that comes back with its clock restarted (earlier than its last frame) was
+    blind for good: its ordering state was never reset on a reconnect. Now a new connection
+    is followed from its first frame, nothing dropped."""
+    from daemon_fakes import StampRig
+
+    rig = None
+
+    def stamp(cam, seq, ts):
+        return ts - 10 * 10**9 if rig.opens[cam] >= 2 else ts
+
+    rig = StampRig(stamp, fps=100)
+    sink = FakeSink(queue_len=10000)
+    pipe = Pipeline(config(1), make_components(rig, [sink]))
+    pipe.start()
+    try:
+        assert wait_until(lambda: len(sink.received) > 10)
+        rig.unplugged.add("cam0")
+        assert wait_until(lambda: not pipe.workers["cam0"].up)
+        rig.unplugged.clear()
+        assert wait_until(lambda: sum(p.timestamp_ns < rig.t0_ns for p in sink.received) > 20, 10)
+        st = pipe.stats()["cameras"]["cam0"]
+    finally:
+        assert pipe.stop(3)
+    assert st["reanchors"] == 1 and st["out_of_order"] == 0 and st["reconnects"] >= 1
+
+
+@pytest.mark.parametrize("n_bad", [1, 3])
+def test_two_camera_sets_recover_from_bad_stamps(n_bad):
+    """Multi-view: cam1's bad stamps far ahead blinded cam1 (ordering), and, grouped as a set of
+    their own, made cam0's every later frame "late" in the grouper: no set was fused again.
+    Now the sets are complete again after one bad frame at once, after a burst once cam1's
+    clock is followed again (the grouper forgets the bad time)."""
+    from daemon_fakes import StampRig
+
+    from mocapd.drivers.cameras.grouping import FrameGrouper
+
+    names = ["cam0", "cam1"]
+    fitter = FakeFitter()
+    comp = make_components(StampRig(_bad_stamps("cam1", 30, n_bad, AHEAD_NS), fps=100), [FakeSink(queue_len=10000)],
+                           fitter, calibration_for(names))
+    comp.make_grouper = FrameGrouper
+    pipe = Pipeline(config(2, calibrated=True), comp)
+    pipe.start()
+    try:
+        assert wait_until(lambda: pipe.workers["cam1"].out_of_order > 0, 10)
+        n = len(fitter.fits)
+        assert wait_until(lambda: sum(f == ("world", tuple(names)) for f in fitter.fits[n:]) > 20, 10)
+        st = pipe.stats()["cameras"]
+    finally:
+        assert pipe.stop(3)
+    assert st["cam1"]["reanchors"] == (0 if n_bad == 1 else 1) and st["cam0"]["out_of_order"] == 0
+
+
+@pytest.mark.parametrize("n_bad", [1, 3])
+def test_lossless_replay_gets_past_a_corrupt_pts(n_bad):
+    """replay --fast of two files, one with corrupt frame times far ahead: that camera's source
+    waited in the skew gate for the other to catch up with it (until the other file ended), and
+    then dropped every later frame of its own. Now the rest of the replay is fused as recorded,
+    and two runs agree."""
+    from daemon_fakes import StampRig
+
+    from mocapd.drivers.cameras.grouping import FrameGrouper
+
+    def once():
+        res = []
+        rig = StampRig(_bad_stamps("cam1", 40, n_bad, AHEAD_NS), fps=60, n_frames=160, file_time=True)
+        comp = make_components(rig, [FakeSink(queue_len=1000)], FakeFitter(), calibration_for(["cam0", "cam1"]))
+        comp.make_grouper = FrameGrouper
+        pipe = Pipeline(config(2, calibrated=True), comp, lossless=True, on_result=res.append)
+        pipe.start()
+        assert pipe.wait_done(20)
+        pipe.stop(2)
+        return res, pipe.stats()["cameras"]["cam1"]
+
+    (a, st), (b, _) = once(), once()
+    assert [(r.timestamp_ns, sorted(k for k, v in r.keypoints.items() if v is not None)) for r in a] == \
+        [(r.timestamp_ns, sorted(k for k, v in r.keypoints.items() if v is not None)) for r in b]
+    assert st["out_of_order"] >= 1 and st["reanchors"] == (0 if n_bad == 1 else 1)
+    if n_bad == 1:  # that frame alone is missing: every later set is fused from both views
+        both = [r for r in a if all(v is not None for v in r.keypoints.values())]
+        assert len(both) == 159 and all(r.pose is not None for r in both[40:])
+    else:  # a burst passes as a jump ahead (the skew gate then holds cam1 until cam0 ends), but
+        # every one of cam1's later frames still makes its result once its clock is followed again
+        seen = {r.keypoints["cam1"].seq for r in a if r.keypoints["cam1"] is not None}
+        assert set(range(43 + 30, 160)) <= seen
