@@ -1344,8 +1344,11 @@ class Pipeline:
         return cm
 
     def _lift_best(self, good: dict, present: dict, calib: dict, ts: int, seq: int) -> Keypoints3D:
-        # best single view: most confident keypoints, then the highest total confidence
-        name = max(good, key=lambda k: (_n_good(good[k].conf, self.cfg.fitting.min_conf), float(good[k].conf.sum()), k))
+        # best single view: with a rig, a calibrated one first (a set lifted in one camera's own
+        # frame leaves the world frame: filters, jump gate and tracking restart there and back);
+        # then the most confident keypoints, then the highest total confidence
+        name = max(good, key=lambda k: (self.multiview and k in calib, _n_good(good[k].conf, self.cfg.fitting.min_conf),
+                                        float(good[k].conf.sum()), k))
         cm = self._camera_model(name, present[name], calib)
         det = self.workers[name].detector if name in self.workers else None
         kp3 = self.comp.lift(good[name], cm, scale_m=self.cfg.model.stature_m,

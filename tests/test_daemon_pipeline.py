@@ -768,8 +768,9 @@ def test_one_frame_the_calibration_cannot_fit_costs_the_camera_only_that_frame(c
     for models in tri.values():
         assert set(models) == {"cam0", "cam1"}
         np.testing.assert_array_equal(models["cam1"].K, calib["cam1"].K)
-    for seq in (5, 9):  # the odd frame's set: lifted, with the model of that frame's size
-        assert lifted[seq].size_wh == (W * 3, H)
+    for seq in (5, 9):  # the odd frame's set: lifted from the calibrated view, in the world frame
+        assert lifted[seq] is calib["cam0"] or lifted[seq].name == "cam0", lifted[seq]
+        assert results[seq].kp3d.frame == "world", results[seq].kp3d.frame
     assert results[-1].kp3d.frame == "world" and results[-1].kp3d.cameras == ("cam0", "cam1")
     assert pipe.multiview and set(pipe.calibration) == {"cam0", "cam1"}
     assert set(pipe.calibration_in_use()) == {"cam0", "cam1"}  # what replay reports
