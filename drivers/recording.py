@@ -41,7 +41,12 @@ much was left unread and ``lost_messages`` how many whole messages the partial
 chunk held (a lower bound). A chunk whose content is damaged (a CRC mismatch) while
 its record's length still leads to the next record is skipped and named in
 ``damaged``; the chunks after it are read (one flipped byte costs one chunk, ~0.5 s,
-not the rest of the take).
+not the rest of the take). :func:`read_recording` skips a message that does not decode
+(a frame, depth image, mask, keypoints or pose: not an image, not JSON, a field missing
+or of the wrong type) with a warning, naming it (topic, log time, why) in the report's
+``bad_messages``, as replay skips a bad frame; a ``/calibration`` that does not decode
+raises RecordingError naming the file, the message and what is wrong (every frame of the
+take would read as uncalibrated: a refinement would say "no calibration").
 """
 
 from __future__ import annotations
@@ -574,7 +579,8 @@ class ScanReport:
     whole messages seen in the partial chunk (a lower bound); ``damaged``: the chunks whose
     content did not decode (a CRC mismatch, say) while their record's frame held, skipped so
     that the chunks after them are read; ``error`` names what stopped the read early, or
-    the first damage."""
+    the first damage; ``bad_messages``: see :func:`read_recording` (``complete`` is about
+    the file's records, not their payloads)."""
 
     size_bytes: int = 0
     read_bytes: int = 0
@@ -587,6 +593,9 @@ class ScanReport:
     topics: Counter = field(default_factory=Counter)   # messages per topic, filtered or not
     damaged: list[str] = field(default_factory=list)
     skipped_bytes: int = 0
+    #: messages read whole whose payload did not decode, skipped by read_recording:
+    #: "<topic> at <log time> s: <why>"
+    bad_messages: list[str] = field(default_factory=list)
 
     @property
     def lost_bytes(self) -> int:
@@ -794,6 +803,12 @@ def iter_records(path: str | Path) -> _Scanner:
 
 
 # ------------------------------------------------------------- decoding
+#: what a message that does not decode raises: not an image, a payload that is not JSON
+#: (``{"_raw": ...}``) or not an object, one without the keys its kind has, or a number JSON
+#: reads as infinite where an integer belongs (``int(inf)``: a time, an image size)
+UNDECODABLE = (RecordingError, KeyError, TypeError, ValueError, AttributeError, OverflowError, IndexError)
+
+
 def decode_camera_info(name: str, payload: dict) -> CameraModel:
     """A ``foxglove.CameraCalibration`` payload (what the recorder writes on
     ``/<camera>/calibration``) → the camera's intrinsics (no extrinsics: R = I, t = 0); the
@@ -829,7 +844,10 @@ def _usable(cam: CameraModel) -> CameraModel:
 
 def decode_image(payload: dict, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
     buf = np.frombuffer(base64.b64decode(payload["data"]), np.uint8)
-    img = cv2.imdecode(buf, flags)
+    try:
+        img = cv2.imdecode(buf, flags)
+    except cv2.error:  # empty data: OpenCV asserts rather than returning None
+        img = None
     if img is None:
         raise RecordingError("an image message does not decode")
     return img
@@ -937,10 +955,31 @@ def start_on_message_clock(stored_ns: int | None, first_ns: int) -> int:
 
 def read_calibration(path: str | Path) -> dict[str, CameraModel]:
     """The first ``/calibration`` of a recording (the recorder writes it first), without
-    reading the rest of the file; ``{}`` when there is none."""
+    reading the rest of the file; ``{}`` when there is none. RecordingError when it does not
+    decode (see :func:`_decoded_calibration`)."""
     for m in iter_recording(path, topics={TOPIC_CALIBRATION}):
-        return decode_calibration(m.payload)
+        return _decoded_calibration(path, m)
     return {}
+
+
+def _decoded_calibration(path, m: RecordedMessage) -> dict[str, CameraModel]:
+    """A ``/calibration`` message's cameras, else RecordingError naming the file, the message
+    and what is wrong. Not skipped as a bad frame is: without it every frame of the take reads
+    as uncalibrated, and what the reader then says ("no calibration") would be untrue."""
+    try:
+        return decode_calibration(m.payload)
+    except UNDECODABLE as e:
+        raise RecordingError(f"{path}: the calibration on {m.topic} at {m.log_time_ns * 1e-9:.3f} s "
+                             f"does not decode ({_why(m, e)})") from e
+
+
+def _why(m: RecordedMessage, e: Exception) -> str:
+    """What is wrong with a message, in words (a KeyError's text alone is the key)."""
+    if isinstance(m.payload, dict) and "_raw" in m.payload:
+        return "the payload is not JSON"
+    if isinstance(e, KeyError):
+        return f"no {e} field"
+    return str(e) if isinstance(e, RecordingError) else f"{type(e).__name__}: {e}"
 
 
 def recording_cameras(path: str | Path) -> list[str]:
@@ -967,44 +1006,63 @@ def recording_cameras(path: str | Path) -> list[str]:
     return sorted(names)
 
 
+def _decode_into(rec: Recording, m: RecordedMessage, images: bool, depth: dict, masks: dict) -> None:
+    """One message of :func:`read_recording` into ``rec`` (depth and masks into theirs, to
+    be put on their frames and keypoints); one of UNDECODABLE when it does not decode."""
+    from mocapd.drivers.frame import Frame
+
+    p = m.payload
+    parts = m.topic.strip("/").split("/")
+    if m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "image":
+        if images:
+            cam = parts[0]
+            img, ns = decode_image(p), payload_ns(p, m.log_time_ns)
+            rec.frames.setdefault(cam, []).append(Frame(camera=cam, image_bgr=img, timestamp_ns=ns,
+                                                        seq=int(p.get("seq", 0)), camera_model=rec.calibration.get(cam)))
+    elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "depth":
+        if images:
+            mm = decode_image(p, cv2.IMREAD_UNCHANGED)
+            if mm.ndim != 2:  # a colour PNG: no depth per pixel
+                raise RecordingError(f"a depth image has {mm.shape[2]} channels, not one")
+            depth[(parts[0], payload_ns(p, m.log_time_ns))] = mm.astype(np.float32) * 1e-3
+    elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "mask":
+        if images:
+            mk = decode_image(p, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
+            masks[(parts[0], payload_ns(p, m.log_time_ns))] = mk
+    elif m.schema == "mocapd.Keypoints2p5D":
+        kp = decode_keypoints(p)
+        rec.keypoints.setdefault(kp.camera, []).append(kp)
+    elif m.schema == "mocapd.Keypoints3D":
+        rec.keypoints3d.append(decode_keypoints3d(p))
+    elif m.schema == "mocapd.SmplPose":
+        rec.poses.setdefault(m.topic, []).append(decode_pose(p))
+
+
 def read_recording(path: str | Path, *, images: bool = True) -> Recording:
     """Read a whole recording (``images=False``: skip decoding frames). Tolerates a
-    truncated file: replays up to the last whole chunk; see ``.report``.
-    Raises RecordingError when the file is missing or not MCAP."""
+    truncated file: replays up to the last whole chunk; see ``.report``. A message that does
+    not decode is skipped and named in ``.report.bad_messages``, with a warning. Raises
+    RecordingError when the file is missing or not MCAP, or its calibration does not decode."""
     from mocapd.drivers.frame import Frame
 
     rec = Recording(Path(path))
     scan = iter_recording(path)
     depth: dict[tuple[str, int], np.ndarray] = {}
     masks: dict[tuple[str, int], np.ndarray] = {}
+    bad = scan.report.bad_messages
     for m in scan:
         rec.topics[m.topic] += 1
         rec.first_ns = m.log_time_ns if rec.first_ns is None else min(rec.first_ns, m.log_time_ns)
-        p = m.payload
-        parts = m.topic.strip("/").split("/")
         if m.topic == TOPIC_CALIBRATION:
-            rec.calibration.update(decode_calibration(p))
-        elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "image":
-            if images:
-                cam = parts[0]
-                rec.frames.setdefault(cam, []).append(Frame(
-                    camera=cam, image_bgr=decode_image(p), timestamp_ns=payload_ns(p, m.log_time_ns),
-                    seq=int(p.get("seq", 0)), camera_model=rec.calibration.get(cam)))
-        elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "depth":
-            if images:
-                mm = decode_image(p, cv2.IMREAD_UNCHANGED)
-                depth[(parts[0], payload_ns(p, m.log_time_ns))] = mm.astype(np.float32) * 1e-3
-        elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "mask":
-            if images:
-                masks[(parts[0], payload_ns(p, m.log_time_ns))] = (
-                    decode_image(p, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0)
-        elif m.schema == "mocapd.Keypoints2p5D":
-            kp = decode_keypoints(p)
-            rec.keypoints.setdefault(kp.camera, []).append(kp)
-        elif m.schema == "mocapd.Keypoints3D":
-            rec.keypoints3d.append(decode_keypoints3d(p))
-        elif m.schema == "mocapd.SmplPose":
-            rec.poses.setdefault(m.topic, []).append(decode_pose(p))
+            rec.calibration.update(_decoded_calibration(rec.path, m))
+            continue
+        try:
+            _decode_into(rec, m, images, depth, masks)
+        except UNDECODABLE as e:
+            # one bad message costs that message, as in replay (not the take)
+            bad.append(f"{m.topic} at {m.log_time_ns * 1e-9:.3f} s: {_why(m, e)}")
+            if len(bad) <= 5:  # (then only the count: a take of bad frames would flood the log)
+                log.warning("recording %s: %s; skipped", rec.path, bad[-1])
     if masks:  # back onto their keypoints (same camera, same capture time)
         for cam, kps in rec.keypoints.items():
             for i, kp in enumerate(kps):
@@ -1018,6 +1076,8 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
                 if d is not None and d.shape == fr.image_bgr.shape[:2]:
                     frames[i] = Frame(fr.camera, fr.image_bgr, fr.timestamp_ns, fr.seq, d, fr.camera_model, fr.meta)
     rec.report = scan.report
+    if len(bad) > 5:
+        log.warning("recording %s: %d messages did not decode and were skipped", rec.path, len(bad))
     if not rec.report.complete:
         how = f"has {len(rec.report.damaged)} damaged chunk(s)" if rec.report.damaged else "is truncated"
         log.warning("recording %s %s: %s; read %d messages, lost %d bytes (at least %d messages)",

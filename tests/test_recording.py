@@ -431,7 +431,7 @@ def test_a_wall_clock_start_with_file_time_messages_reads_from_the_first_message
 # ------------------------------------------------------------- damaged messages, the recorded model
 def _hand_written_mcap(path, n, bad):
     """An MCAP of n 32x32 JPEG frames on /A/image, written with the mcap library (not the
-    recorder); ``bad``: {index: "jpeg" (bytes that are not an image) | "json" (not JSON)}."""
+    recorder); ``bad``: {index: "jpeg" (bytes that are not an image) | "empty" (none) | "json" (not JSON)}."""
     import base64
 
     import cv2
@@ -448,7 +448,7 @@ def _hand_written_mcap(path, n, bad):
             jpg = cv2.imencode(".jpg", np.full((32, 32, 3), i * 20, np.uint8))[1].tobytes()
             t = i * 33_333_333
             p = {"timestamp": {"sec": t // 10**9, "nsec": t % 10**9}, "frame_id": "A", "format": "jpeg",
-                 "seq": i, "data": base64.b64encode(b"garbage" if bad.get(i) == "jpeg" else jpg).decode()}  # fmt: skip
+                 "seq": i, "data": base64.b64encode({"jpeg": b"garbage", "empty": b""}.get(bad.get(i), jpg)).decode()}  # fmt: skip
             data = b"{not json" if bad.get(i) == "json" else json.dumps(p).encode()
             w.add_message(ch, log_time=t, publish_time=t, data=data)
         w.finish()
@@ -457,20 +457,21 @@ def _hand_written_mcap(path, n, bad):
 def test_a_message_that_does_not_decode_is_skipped_and_named(tmp_path, caplog):
     """One undecodable frame made McapCamera.read raise; the pipeline reopened the file from
     frame 0, for ever (audit: `mocapd replay` never ended). Now the frame is skipped with a
-    warning naming file, camera and seq; the frames after it play."""
+    warning naming file, camera and seq; the frames after it play. An empty image made OpenCV
+    assert (cv2.error, not a None image) and still ended the replay."""
     import logging
 
     path = tmp_path / "bad.mcap"
-    _hand_written_mcap(path, 8, {3: "jpeg", 5: "json"})
+    _hand_written_mcap(path, 9, {3: "jpeg", 5: "json", 6: "empty"})
     with caplog.at_level(logging.WARNING, logger="mocapd.cameras"):
         with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as cam:
             got = []
             while (f := cam.read(1.0)) is not None:
                 got.append(f.meta["recorded_seq"])
-            assert cam.skipped == 2
-    assert got == [0, 1, 2, 4, 6, 7]
+            assert cam.skipped == 3
+    assert got == [0, 1, 2, 4, 7, 8]
     msgs = [r.getMessage() for r in caplog.records if "does not decode" in r.getMessage()]
-    assert len(msgs) == 2 and "bad.mcap" in msgs[0] and "(seq 3)" in msgs[0] and "camera A" in msgs[0]
+    assert len(msgs) == 3 and "bad.mcap" in msgs[0] and "(seq 3)" in msgs[0] and "camera A" in msgs[0]
 
 
 def test_replay_keeps_the_recorded_intrinsics(tmp_path):
@@ -524,7 +525,7 @@ def test_a_recorded_calibration_that_cannot_be_used_is_refused_naming_what_is_wr
         for i in range(3):
             rec.write_frame(Frame("A", np.full((24, 32, 3), 40 * i, np.uint8), 10**9 + i * 33_333_333, i))
     why = "fx must be a finite number > 0" if bad == "zero K" else "rotation and translation must be finite"
-    with pytest.raises(ValueError, match=f"camera 'A': {why}"):
+    with pytest.raises(RecordingError, match=f"camera 'A': {why}"):
         read_calibration(path)
     assert mcap_calibration(path) == {}
     with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as c:
@@ -593,3 +594,77 @@ def test_the_summary_after_a_damaged_chunk_is_the_read_files_own(tmp_path):
         got.append((m.topic, m.payload["i"] < 40))
     assert len(scan.report.damaged) == 1
     assert all(topic == ("/x" if early else "/y") for topic, early in got) and len(got) > 60
+
+
+def _take_with_a_bad_message(path, frames, topic, schema, data: bytes):
+    """Calibration and five frames (with depth) of camera a, and one message of ``data``
+    on ``topic`` at 0.5 s, after them."""
+    with McapRecorder(path) as rec:
+        rec.write_calibration({"a": frames[0].camera_model}, frames[0].timestamp_ns)
+        for f in frames:
+            rec.write_frame(f)
+        with rec._lock:  # (raw bytes: what the recorder itself would never write)
+            rec._add_locked(topic, schema, data, 500_000_000)
+    return path
+
+
+def _b64(b: bytes) -> str:
+    import base64
+
+    return base64.b64encode(b).decode()
+
+
+def _png(a) -> bytes:
+    import cv2
+
+    return cv2.imencode(".png", a)[1].tobytes()
+
+
+BAD_MESSAGES = {  # what fuzzing fed read_recording, and what each gave before
+    "empty JPEG": ("/a/image", "foxglove.CompressedImage", {"timestamp_ns": 1, "data": ""}),  # cv2.error
+    "not JSON": ("/a/image", "foxglove.CompressedImage", b"{not json"),  # KeyError
+    "colour depth": ("/a/depth", "foxglove.CompressedImage",
+                     {"timestamp_ns": 1, "data": _b64(_png(np.zeros((72, 96, 3), np.uint8)))}),  # dropped unnamed
+    "garbage mask": ("/a/mask", "foxglove.CompressedImage", {"timestamp_ns": 1, "data": _b64(b"xx")}),
+    "keypoints as a list": ("/a/keypoints", "mocapd.Keypoints2p5D", [1, 2]),  # TypeError
+    "keypoints3d of text": ("/keypoints3d", "mocapd.Keypoints3D", {"timestamp_ns": 1, "xyz_m": "x", "conf": []}),
+    "pose time infinite": ("/pose", "mocapd.SmplPose", b'{"timestamp_ns": 1e999}'),  # OverflowError
+}
+
+
+@pytest.mark.parametrize("bad", list(BAD_MESSAGES))
+def test_read_recording_skips_and_names_a_message_that_does_not_decode(tmp_path, frames, bad, caplog):
+    """read_recording promises RecordingError for a file it cannot read; a damaged payload in a
+    whole file raised whatever its decoder did (KeyError, cv2.error, OverflowError: a traceback
+    from `mocapd refine`), or was dropped unnamed. Now it is skipped as replay skips a bad frame:
+    named (topic, log time, why) in report.bad_messages and the log; the rest is read."""
+    import logging
+
+    topic, schema, payload = BAD_MESSAGES[bad]
+    data = payload if isinstance(payload, bytes) else json.dumps(payload).encode()
+    path = _take_with_a_bad_message(tmp_path / "bad.mcap", frames, topic, schema, data)
+    with caplog.at_level(logging.WARNING, logger="mocapd.recording"):
+        rec = read_recording(path)
+    assert len(rec.frames["a"]) == 5 and "a" in rec.calibration
+    assert all(f.depth_m is not None and f.depth_m.ndim == 2 for f in rec.frames["a"])
+    assert len(rec.report.bad_messages) == 1 and rec.report.bad_messages[0].startswith(f"{topic} at 0.500 s: ")
+    assert any("bad.mcap" in r.getMessage() and f"{topic} at 0.500 s" in r.getMessage() for r in caplog.records)
+    assert rec.complete  # (the file's records are whole)
+
+
+@pytest.mark.parametrize("payload", [b"{not json", b'{"cameras": [{"name": "a"}]}'])
+def test_a_calibration_that_does_not_decode_is_refused_naming_file_and_message(tmp_path, frames, payload):
+    """A /calibration that does not decode raised a bare KeyError. Skipping it would leave every
+    frame uncalibrated, and a job would then say the recording has no calibration: it is refused,
+    naming the file, the message and what is wrong."""
+    path = _take_with_a_bad_message(tmp_path / "cal.mcap", frames, "/calibration", "mocapd.Calibration", payload)
+    why = "the payload is not JSON" if payload.startswith(b"{not") else "no 'K' field"
+    with pytest.raises(RecordingError, match=rf"cal.mcap: the calibration on /calibration at 0.500 s "
+                                             rf"does not decode \({why}\)"):
+        read_recording(path, images=False)
+    first = tmp_path / "first.mcap"
+    with McapRecorder(first) as rec:
+        with rec._lock:
+            rec._add_locked("/calibration", "mocapd.Calibration", payload, 0)
+    with pytest.raises(RecordingError, match=rf"first.mcap: the calibration .* \({why}\)"):
+        read_calibration(first)

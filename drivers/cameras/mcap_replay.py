@@ -31,6 +31,7 @@ from mocapd.drivers.cameras.base import EndOfStream
 from mocapd.drivers.cameras.files import _TimelineSource
 from mocapd.drivers.recording import (
     TOPIC_CALIBRATION,
+    UNDECODABLE,
     camera_info_topic,
     decode_calibration,
     decode_camera_info,
@@ -44,10 +45,8 @@ from mocapd.drivers.recording import (
 
 log = logging.getLogger("mocapd.cameras")
 
-#: what a message that does not decode raises: not an image, a payload that is not JSON
-#: (``{"_raw": ...}``), one without the keys an image has, or a number JSON reads as infinite
-#: where an integer belongs (``int(inf)``: a time, an image size)
-_UNDECODABLE = (RecordingError, KeyError, TypeError, ValueError, AttributeError, OverflowError)
+#: what a message that does not decode raises (as read_recording skips it)
+_UNDECODABLE = UNDECODABLE
 _UNREAD = object()
 
 
