@@ -32,9 +32,10 @@ def scene_file(tmp_path_factory):
 
 
 def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1_offset_ns: int = 0,
-                   bad: dict | None = None, calibrated=("cam0", "cam1")) -> Path:
+                   bad: dict | None = None, calibrated=("cam0", "cam1"), garble=frozenset()) -> Path:
     """A small MCAP recording as the realtime path writes it: calibration (of the
-    ``calibrated`` cameras), frames of two cameras, realtime poses (those of ``body``)."""
+    ``calibrated`` cameras), frames of two cameras, realtime poses (those of ``body``);
+    ``garble``: (topic, seq) of the messages written as bytes that are not JSON."""
     from mocapd.drivers.frame import Frame
     from mocapd.drivers.recording import McapRecorder
     from mocapd.fitting.anerf.toy import make_toy_scene
@@ -42,6 +43,8 @@ def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1
 
     scene, _, _ = make_toy_scene(n_frames=n_frames, n_cameras=2, size_wh=(24, 24), rest=body.rest_joints())
     with McapRecorder(path) as rec:
+        enc = rec._encode
+        rec._encode = lambda topic, p: b"{not json" if (topic, p.get("seq")) in garble else enc(topic, p)
         rec.write_calibration({c.name: c for c in scene.cameras if c.name in calibrated}, timestamp_ns=0)
         for f in range(n_frames):
             ts = int(scene.timestamps_ns[f])
@@ -123,6 +126,22 @@ def test_poses_of_a_failed_fit_are_left_out(tmp_path, toy_body):
     allbad = make_recording(tmp_path / "bad.mcap", toy_body, n_frames=2,
                             bad={0: {"scale": nan}, 1: {"scale": nan}})
     with pytest.raises(RecordingError, match="none of its 2 poses"):
+        scene_from_recording(allbad, refine_cfg(tmp_path), max_side=24, body=toy_body)
+
+
+def test_a_message_that_does_not_decode_costs_that_message(tmp_path, toy_body):
+    """A damaged pose message raised a bare ValueError out of read_recording (`mocapd refine`:
+    a traceback) and a damaged frame a RecordingError that named nothing. The pose is left
+    out, the frame's view is no view of its pose; with no pose left, the refusal says why."""
+    from mocapd.fitting.anerf.job import scene_from_recording
+
+    rec = make_recording(tmp_path / "take.mcap", toy_body, n_frames=4, garble={("/pose", 1), ("/cam0/image", 2)})
+    sc = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body)
+    assert sc.meta["seqs"] == [0, 2, 3]
+    assert not sc.valid[1, 0] and sc.valid[1, 1] and sc.valid[[0, 2]].all()  # seq 2's cam0 frame is bad
+    allbad = make_recording(tmp_path / "bad.mcap", toy_body, n_frames=2, garble={("/pose", 0), ("/pose", 1)})
+    with pytest.raises(RecordingError, match=r"no poses on /pose to refine \(2 message\(s\) did not decode, "
+                                             r"the first /pose at [0-9.]+ s: the payload is not JSON\)"):
         scene_from_recording(allbad, refine_cfg(tmp_path), max_side=24, body=toy_body)
 
 

@@ -71,6 +71,9 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     # why a recording lacks what a job needs is often that it was cut short
     cut = "" if rec.complete else (f" (the recording is truncated: {rec.report.error}; {rec.report.messages} "
                                    f"messages read, {rec.lost_bytes} bytes lost)")
+    if rec.report.bad_messages:  # or that its messages did not decode
+        bad = rec.report.bad_messages
+        cut += f" ({len(bad)} message(s) did not decode, the first {bad[0]})"
     poses = sorted(rec.poses.get(pose_topic, []), key=lambda p: p.timestamp_ns)
     n_all = len(poses)
     poses = [p for p in poses if p.tracking != "lost" and np.isfinite(p.pose_aa).all()
@@ -143,14 +146,18 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
             valid[f, c] = True
     col = {n: c for c, n in enumerate(per_cam)}
     got_masks = {}  # the last mask of a frame wins, as in read_recording
+    decoded = set()
     for kind, n, i, a in index.decode(want, kp_ts):
         if kind == "mask":
             got_masks[(n, i)] = cv2.resize(a, (W, H)) > 0.5
             continue
+        decoded.add((n, i))
         if a.shape[1] != W or a.shape[0] != H:
             a = cv2.resize(a, (W, H), interpolation=cv2.INTER_AREA)
         for f in want[(n, i)]:
             images[f, col[n]] = a[..., ::-1]
+    for n, i in set(want) - decoded:  # its image did not decode (named in the log): no view there
+        valid[want[(n, i)], col[n]] = False
     for (n, i), fs in want.items():
         c = col[n]
         for f in fs:
@@ -185,33 +192,54 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
 
 class _FrameIndex:
     """The frames of a recording without their pixels: per camera the capture time of
-    each image in file order (``ts``) and the image size (``size``, of its first frame);
-    ``decode`` then yields only the frames asked for, with their person masks."""
+    each image in file order (``ts``) and the image size (``size``, of its first frame that
+    decodes); ``decode`` then yields only the frames asked for, with their person masks. A
+    message whose time does not read is no frame (in both passes, so frame numbers agree);
+    one whose image does not decode is skipped with a warning, as read_recording skips it."""
 
     def __init__(self, path, rec):
-        from mocapd.drivers.recording import decode_image, iter_recording, payload_ns
+        from mocapd.drivers.recording import UNDECODABLE, decode_image, iter_recording
 
         self.path = path
         topics = [t for t in rec.topics if len(t.strip("/").split("/")) == 2 and t.endswith("/image")]
         ts: dict[str, list[int]] = {}
         self.size: dict[str, tuple[int, int]] = {}
         for m in iter_recording(path, topics=set(topics)):
-            if m.schema != "foxglove.CompressedImage":
+            if m.schema != "foxglove.CompressedImage" or (t := self._time(m)) is None:
                 continue
             n = m.topic.strip("/").split("/")[0]
-            ts.setdefault(n, []).append(payload_ns(m.payload, m.log_time_ns))
+            ts.setdefault(n, []).append(t)
             if n not in self.size:
-                h, w = decode_image(m.payload).shape[:2]
+                try:
+                    h, w = decode_image(m.payload).shape[:2]
+                except UNDECODABLE as e:
+                    self._skip(m, e)
+                    continue
                 self.size[n] = (w, h)
-        self.ts = {n: np.array(v, np.int64) for n, v in ts.items()}
+        # a camera none of whose images decodes has no frames
+        self.ts = {n: np.array(v, np.int64) for n, v in ts.items() if n in self.size}
         self.cameras = sorted(self.ts)
+
+    def _time(self, m, warn: bool = True) -> int | None:
+        from mocapd.drivers.recording import UNDECODABLE, payload_ns
+
+        try:
+            return payload_ns(m.payload, m.log_time_ns)
+        except UNDECODABLE as e:
+            if warn:
+                self._skip(m, e)
+            return None
+
+    def _skip(self, m, e: Exception) -> None:
+        log.warning("%s: %s message at %.3f s does not decode (%s); skipped", self.path, m.topic,
+                    m.log_time_ns * 1e-9, e)
 
     def decode(self, want: dict[tuple[str, int], list], kp_ts: dict[str, set]):
         """("image" | "mask", camera, frame number, array) for each (camera, frame number)
         in want, as each is read (nothing else is decoded or kept). A mask is the
         recording's /<camera>/mask at the frame's time when keypoints were recorded
         then too (as read_recording attaches them to the keypoints)."""
-        from mocapd.drivers.recording import decode_image, iter_recording, payload_ns
+        from mocapd.drivers.recording import UNDECODABLE, decode_image, iter_recording
 
         cams = {n for n, _ in want}
         topics = {f"/{n}/image" for n in cams} | {f"/{n}/mask" for n in cams}
@@ -223,17 +251,24 @@ class _FrameIndex:
             if m.schema != "foxglove.CompressedImage":
                 continue
             n, kind = m.topic.strip("/").split("/")
-            if kind == "image":
-                i = count[n]
-                count[n] += 1
-                if (n, i) in want:
-                    yield "image", n, i, decode_image(m.payload)
+            if (t := self._time(m, warn=kind != "image")) is None:  # (an image's: named by __init__)
                 continue
-            t = payload_ns(m.payload, m.log_time_ns)
-            if (n, t) in at and t in kp_ts.get(n, ()):
-                mk = decode_image(m.payload, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0
-                for i in at[(n, t)]:
-                    yield "mask", n, i, mk
+            want_it = (n, count[n]) in want if kind == "image" else (n, t) in at and t in kp_ts.get(n, ())
+            if kind == "image":
+                count[n] += 1
+            if not want_it:
+                continue
+            try:
+                a = decode_image(m.payload, cv2.IMREAD_COLOR if kind == "image" else cv2.IMREAD_GRAYSCALE)
+            except UNDECODABLE as e:
+                self._skip(m, e)
+                continue
+            if kind == "image":
+                yield "image", n, count[n] - 1, a
+                continue
+            mk = a.astype(np.float32) / 255.0
+            for i in at[(n, t)]:
+                yield "mask", n, i, mk
 
 
 def _fps(ts: np.ndarray) -> float:
