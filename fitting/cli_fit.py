@@ -34,10 +34,9 @@ from pathlib import Path
 import numpy as np
 
 from mocapd.daemon.errors import MocapError
-from mocapd.fitting.kama import sanitize
 from mocapd.fitting.refine import FitState
 from mocapd.fitting.rotations import quat_nlerp, quat_to_rotvec, rotvec_nearest, rotvec_to_quat
-from mocapd.fitting.streaming import MIN_KEYPOINTS
+from mocapd.fitting.streaming import MIN_KEYPOINTS, usable_keypoints
 
 log = logging.getLogger(__name__)
 
@@ -394,11 +393,12 @@ def main(args) -> int:
     if lost:
         how = ("hold the previous pose" if args.no_smooth
                else "are bridged from the frames around them")
-        few = sum(np.count_nonzero(sanitize(x, cf, cfg.min_conf)[1]) < MIN_KEYPOINTS  # (the fitter's rule)
+        few = sum(np.count_nonzero(usable_keypoints(x, cf, cfg.min_conf)[1]) < MIN_KEYPOINTS  # (the fitter's rule)
                   for x, cf in zip(data["kp3d"], c, strict=True))
         if few:
             print(f"warning: {few} of {T} frames had fewer than {MIN_KEYPOINTS} keypoints above "
-                  f"min_conf {cfg.min_conf:g} and {how} (tracking = 'lost')", file=sys.stderr)
+                  f"min_conf {cfg.min_conf:g} (and where a body can be) and {how} (tracking = 'lost')",
+                  file=sys.stderr)
         if lost > few:  # (they had been reported as frames with too few keypoints)
             print(f"warning: {lost - few} of {T} frames could not be fitted (the fit was not finite: "
                   f"keypoints out of any body's range?) and {how} (tracking = 'lost')", file=sys.stderr)

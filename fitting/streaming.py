@@ -3,7 +3,8 @@
 ``StreamingFitter(body, cfg).fit(kp: Keypoints3D, cameras=None) -> BodyPose``, one call per
 frame; the fitter keeps its own state (previous solution, running shape):
 
-1. keypoints below ``cfg.min_conf`` (or non-finite) count as missing;
+1. keypoints below ``cfg.min_conf``, non-finite or out of any body's place (see
+   :func:`usable_keypoints`) count as missing;
 2. fewer than :data:`MIN_KEYPOINTS` left: the previous pose is held and reported
    ``tracking="lost"`` (the rest pose if there is none yet);
 3. first frame, after a loss or after :meth:`reset`: KAMA gives the start;
@@ -45,7 +46,8 @@ from mocapd.fitting.refine import FitState, FrameData, Refiner, View
 from mocapd.fitting.rotations import NEAREST_MAX_ANGLE
 from mocapd.fitting.types import N_JOINTS, BodyPose, Keypoints3D
 
-__all__ = ["StreamingFitter", "MIN_KEYPOINTS", "OUTLIER_M", "REINIT_RMS_M", "views_for"]
+__all__ = ["StreamingFitter", "MIN_KEYPOINTS", "OUTLIER_M", "REINIT_RMS_M", "MAX_COORD_M", "usable_keypoints",
+           "views_for"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +57,18 @@ REINIT_RMS_M = 0.06
 # (dropped, and the frame fitted again without it): keypoint noise is a few cm, and a body
 # cannot stretch to a point 20 cm off
 OUTLIER_M = 0.2
+# A 3D keypoint farther than this from its frame's origin (world or a camera) is missing: no rig
+# sees a person 100 km away, in metres or in millimetres (`mocapd fit` fits a take in mm at
+# scale 1000, with a warning). Such a "finite" keypoint (1e308: a missing sentinel; 1e6) either
+# overflowed the fit or pulled the body there: a warm frame came out "tracking" 1000 km off.
+MAX_COORD_M = 1e5
+# ... and so is one farther from the median of the frame's keypoints than a body reaches:
+# BODY_REACH_M (no body is 3 m across), or REACH_FACTOR x the keypoints' median distance from
+# it where that is more (a take in millimetres; a body's keypoints lie within 4.9x of it: the
+# toy and open bodies, 2000 poses of 0.8 rad per joint). The outlier gate (OUTLIER_M) acts
+# after the fit, which a keypoint 100 m off had already dragged 12 m (the gate then failed).
+BODY_REACH_M = 3.0
+REACH_FACTOR = 10.0
 # With a free shape, the betas are refined for this many tracked frames (the shape posterior
 # accumulating over them); then the estimate is kept fixed (a person's shape does not change;
 # the fit gets cheaper).
@@ -77,6 +91,24 @@ L2D_PERSON_M = 1.7
 # a person smaller than this in a view counts as this big (a few pixels of extent would make
 # a crop pixel a tiny fraction of an image pixel and L2D outweigh everything)
 L2D_MIN_EXTENT_PX = 32.0
+
+
+def usable_keypoints(xyz, conf, min_conf: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The frame's keypoints as the fitter uses them: ``(X, conf, placed)``, with the missing
+    ones at 0 and confidence 0 (:func:`~mocapd.fitting.kama.sanitize`: non-finite or at most
+    ``min_conf``) and also those out of any body's place (:data:`MAX_COORD_M`,
+    :data:`BODY_REACH_M`); ``placed``: the keypoints that only the latter took out."""
+    X, c = sanitize(xyz, conf, min_conf)
+    seen = c > 0
+    ok = seen & (np.abs(X).max(1) <= MAX_COORD_M)
+    if np.count_nonzero(ok) >= MIN_KEYPOINTS:  # (fewer: the frame is lost anyway)
+        mid = np.median(X[ok], axis=0)
+        d = np.linalg.norm(np.where(ok[:, None], X, mid) - mid, axis=1)
+        ok &= d <= max(BODY_REACH_M, REACH_FACTOR * float(np.median(d[ok])))
+    placed = seen & ~ok
+    if placed.any():
+        X, c = np.where(ok[:, None], X, 0.0), np.where(ok, c, 0.0)
+    return X, c, placed
 
 
 def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
@@ -356,9 +388,12 @@ class StreamingFitter:
         if prior is not None:
             self._prev, self._lost, self._prev_q = prior, False, None
         t0 = time.perf_counter()
-        X, conf = sanitize(kp.xyz_m, kp.conf, self.cfg.min_conf)
+        X, conf, placed = usable_keypoints(kp.xyz_m, kp.conf, self.cfg.min_conf)
         if np.count_nonzero(conf) < MIN_KEYPOINTS:
             return self._lose(kp, t0)
+        if placed.any():  # their 2D keypoints go with them, as the outlier gate's do
+            log.debug("frame %d: %d keypoint(s) out of any body's place left out", kp.seq, np.count_nonzero(placed))
+            kp = dataclasses.replace(kp, xyz_m=np.where(placed[:, None], np.nan, kp.xyz_m))
         # (no L2D weight: the views would not be used)
         views = views_for(kp, cameras, min_conf=self.cfg.min_conf) if self.cfg.w_2d > 0 else []
         timings: dict = {}

@@ -104,9 +104,11 @@ def test_bad_shapes_and_missing_arrays(tmp_path, body_file, capsys):
     assert "no 'kp3d'" in capsys.readouterr().err
 
 
-def test_a_frame_lost_to_a_non_finite_fit_is_said_so_not_as_too_few_keypoints(tmp_path, body_file, capsys):
-    """A frame of keypoints near 1e308 m is lost because its fit is not finite; the summary had
-    called it a frame with fewer than 6 keypoints, and its mean error inf mm."""
+def test_a_frame_of_keypoints_near_float_range_is_said_lost_for_too_few_usable_keypoints(tmp_path, body_file,
+                                                                                         capsys):
+    """A frame of keypoints near 1e308 m was lost because its fit was not finite (its mean error
+    inf mm); now such keypoints are missing before the fit (streaming.MAX_COORD_M), and the
+    summary counts the frame with the others of too few keypoints, by the fitter's own rule."""
     body, th, trans, kp = _seq()
     conf = np.ones((6, 26))
     kp[0] += 1e308
@@ -116,8 +118,8 @@ def test_a_frame_lost_to_a_non_finite_fit_is_said_so_not_as_too_few_keypoints(tm
     with np.errstate(all="ignore"):
         assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file)]) == 0
     cap = capsys.readouterr()
-    assert "1 of 6 frames had fewer than 6 keypoints" in cap.err
-    assert "1 of 6 frames could not be fitted (the fit was not finite" in cap.err
+    assert "2 of 6 frames had fewer than 6 keypoints above min_conf 0.2 (and where a body can be)" in cap.err
+    assert "could not be fitted" not in cap.err
     assert "mean keypoint error inf" not in cap.out and "mean keypoint error nan" not in cap.out
 
 
