@@ -44,7 +44,7 @@ from mocapd.fitting.kama import Kama, sanitize
 from mocapd.fitting.kinematics import FKState
 from mocapd.fitting.refine import FitState, FrameData, Refiner, View
 from mocapd.fitting.rotations import NEAREST_MAX_ANGLE
-from mocapd.fitting.types import N_JOINTS, BodyPose, Keypoints3D
+from mocapd.fitting.types import N_JOINTS, N_KP, BodyPose, Keypoints3D
 
 __all__ = ["StreamingFitter", "MIN_KEYPOINTS", "OUTLIER_M", "REINIT_RMS_M", "MAX_COORD_M", "usable_keypoints",
            "views_for"]
@@ -57,6 +57,15 @@ REINIT_RMS_M = 0.06
 # (dropped, and the frame fitted again without it): keypoint noise is a few cm, and a body
 # cannot stretch to a point 20 cm off
 OUTLIER_M = 0.2
+# A warm fit that ends far off (REINIT_RMS_M) because of a few such keypoints (at most this
+# fraction of the seen ones) is not redone from KAMA: those keypoints are gated first and the
+# frame refitted, and only a fit still far off is redone (from KAMA on the gated keypoints).
+# Redoing it had cost a second solve on every frame with an outlier, and KAMA took its bone
+# directions from the outlier itself. A keypoint gated that way on GATE_FIRST_HOLD frames in a
+# row is not gated first again (the body may really be there: a limb the warm start cannot
+# follow), so the re-init gets its say.
+GATE_FIRST_FRAC = 0.25
+GATE_FIRST_HOLD = 3
 # A 3D keypoint farther than this from its frame's origin (world or a camera) is missing: no rig
 # sees a person 100 km away, in metres or in millimetres (`mocapd fit` fits a take in mm at
 # scale 1000, with a warning). Such a "finite" keypoint (1e308: a missing sentinel; 1e6) either
@@ -100,6 +109,15 @@ def usable_keypoints(xyz, conf, min_conf: float = 0.0) -> tuple[np.ndarray, np.n
     :data:`BODY_REACH_M`); ``placed``: the keypoints that only the latter took out."""
     X, c = sanitize(xyz, conf, min_conf)
     seen = c > 0
+    P = X[seen]
+    if len(P):
+        # the common case, without the medians' ~40 us: the keypoints' box has a diagonal a
+        # body spans (so each is within reach of the median, which lies in the box) and lies
+        # within MAX_COORD_M of the origin
+        lo, hi = P.min(0), P.max(0)
+        e = hi - lo
+        if float(e @ e) <= BODY_REACH_M**2 and max(-float(lo.min()), float(hi.max())) <= MAX_COORD_M:
+            return X, c, np.zeros(c.shape, dtype=bool)
     ok = seen & (np.abs(X).max(1) <= MAX_COORD_M)
     if np.count_nonzero(ok) >= MIN_KEYPOINTS:  # (fewer: the frame is lost anyway)
         mid = np.median(X[ok], axis=0)
@@ -328,6 +346,7 @@ class StreamingFitter:
         self._shape_prec = self.cfg.w_shape * np.eye(self.refiner.nb)
         self._shape_fixed = not self.cfg.fit_shape
         self._info = None  # (state, its shape information) from the last LM solve
+        self._gated_run = np.zeros(N_KP, dtype=np.int64)  # frames in a row each keypoint was gated first
 
     @property
     def betas(self) -> np.ndarray:
@@ -430,12 +449,32 @@ class StreamingFitter:
         fd = FrameData(X, conf, views, theta_prev=init.theta if warm else None, shape_prior=sp)
         t1 = time.perf_counter()
         st, fk = self._solve(init, fd)
+        gated = None
+        first = np.zeros(N_KP, dtype=bool)  # keypoints gated before the re-init check
         if warm and (rms := self._rms(st, fk, X, conf)) > REINIT_RMS_M:
-            fd2 = FrameData(X, conf, views, shape_prior=sp)
-            st2, fk2 = self._solve(self._kama(X, conf, timings), fd2)
-            if self._rms(st2, fk2, X, conf) < rms:  # else the warm start stays: it fits better
-                st, fk, fd = st2, fk2, fd2
-        if self.cfg.iters > 0 and (gated := self._gate_outliers(st, fk, fd)) is not None:
+            if (gated := self._gate_outliers(st, fk, fd, GATE_FIRST_FRAC)) is not None:
+                first = (fd.conf > 0) & (gated.conf == 0)
+                if (self._gated_run[first] >= GATE_FIRST_HOLD).any():
+                    gated, first = None, np.zeros_like(first)
+                else:  # a few outliers pulled the fit off: the frame fitted without them, from
+                    # the warm start (not from where they had pulled it)
+                    st, fk = self._solve(init, gated)
+                    # a keypoint they had only dragged the fit away from (the elbow of an
+                    # outlying wrist) is within reach again: back in, and the frame fitted again
+                    back = first & (self._residuals(st, fk, X) <= OUTLIER_M)
+                    if back.any():
+                        first &= ~back
+                        gated = self._without(fd, first)
+                        st, fk = self._solve(st, gated)
+                    fd = gated
+                    rms = self._rms(st, fk, X, fd.conf)
+            if rms > REINIT_RMS_M:
+                fd2 = FrameData(X, fd.conf, fd.views, shape_prior=sp)
+                st2, fk2 = self._solve(self._kama(X, fd.conf, timings), fd2)
+                if self._rms(st2, fk2, X, fd.conf) < rms:  # else the warm start stays: it fits better
+                    st, fk, fd = st2, fk2, fd2
+        self._gated_run = np.where(first, self._gated_run + 1, 0)
+        if self.cfg.iters > 0 and gated is None and (gated := self._gate_outliers(st, fk, fd)) is not None:
             fd = gated
             st, fk = self._solve(st, fd)
         timings["refine"] = (time.perf_counter() - t1) * 1e3
@@ -498,15 +537,23 @@ class StreamingFitter:
             fk = FKState(None, None, (fk.g - j0) @ Q.T + j0, (fk.kp - j0) @ Q.T + j0)
         return out, fk
 
-    def _gate_outliers(self, st: FitState, fk, fd: FrameData) -> FrameData | None:
+    def _gate_outliers(self, st: FitState, fk, fd: FrameData, max_frac: float = 1.0) -> FrameData | None:
         """The frame's data without the 3D keypoints the fitted body cannot reach (farther
         than :data:`OUTLIER_M` from its keypoint: a triangulation that mixed up a left and a
         right leg across views, a wrong person), their 2D keypoints in every view with them;
         None when there are none, or when so many are that the fit itself is the doubtful
-        part (fewer than :data:`MIN_KEYPOINTS` would remain)."""
-        out = (fd.conf > 0) & (self._residuals(st, fk, fd.x) > OUTLIER_M)
-        if not out.any() or np.count_nonzero((fd.conf > 0) & ~out) < MIN_KEYPOINTS:
+        part (fewer than :data:`MIN_KEYPOINTS` would remain, or more than ``max_frac`` of
+        the seen ones are out)."""
+        seen = fd.conf > 0
+        out = seen & (self._residuals(st, fk, fd.x) > OUTLIER_M)
+        n_out = np.count_nonzero(out)
+        if not n_out or np.count_nonzero(seen) - n_out < MIN_KEYPOINTS or n_out > max_frac * np.count_nonzero(seen):
             return None
+        return self._without(fd, out)
+
+    @staticmethod
+    def _without(fd: FrameData, out: np.ndarray) -> FrameData:
+        """``fd`` with keypoints ``out`` missing, their 2D keypoints in every view with them."""
         views = [dataclasses.replace(v, conf=np.where(out, 0.0, v.conf)) for v in fd.views]
         return FrameData(fd.x, np.where(out, 0.0, fd.conf), views, theta_prev=fd.theta_prev,
                          shape_prior=fd.shape_prior)  # fmt: skip

@@ -169,6 +169,78 @@ def test_a_better_reinit_is_taken_after_a_sudden_turn(toy, monkeypatch):
     assert err[r0] < 0.005
 
 
+class _CountingKama:
+    def __init__(self, kama):
+        self.kama, self.calls = kama, []
+
+    def __call__(self, X, conf, betas=None):
+        self.calls.append(conf.copy())
+        return self.kama(X, conf, betas=betas)
+
+    def __getattr__(self, name):  # the rest of KAMA (its kinematics) as it is
+        return getattr(self.kama, name)
+
+
+def _warm_frames_with_outliers(toy, n, bad_from, bad_to, ks, seed=3):
+    """A fitter over ``n`` frames of a smooth motion, keypoints ``ks`` moved 0.8 m on frames
+    bad_from..bad_to-1: ([poses], the truth, the fitter's counting KAMA)."""
+    th, trans = smooth_motion(n, np.random.default_rng(seed))
+    f = StreamingFitter(toy, FittingConfig(iters=5))
+    f.kama = _CountingKama(f.kama)
+    poses, truth = [], []
+    for t in range(n):
+        xyz = toy.keypoints(th[t], None, trans[t])[0]
+        truth.append(xyz.copy())
+        if bad_from <= t < bad_to:
+            xyz[ks] += [0.0, 0.8, 0.0]
+        poses.append(f.fit(_kp(xyz, t=t)))
+    return poses, truth, f.kama
+
+
+def test_a_few_outliers_are_gated_before_a_reinit_is_tried(toy, monkeypatch):
+    """A warm frame with two 3D outliers: the warm fit ends far off because of them, and is
+    fitted again without them instead of from KAMA, which took its bone directions from the
+    outliers (before: a second solve from KAMA on every such frame). The rest of the body fits
+    as the frame without those keypoints does."""
+    L = HALPE_INDEX
+    ks = [L["l_wrist"], L["r_ankle"]]
+    poses, truth, kama = _warm_frames_with_outliers(toy, 3, 1, 2, ks)
+    assert len(kama.calls) == 1  # the first frame's start only
+    keep = [k for k in range(26) if k not in ks]
+    assert np.linalg.norm(poses[1].keypoints_m[keep] - truth[1][keep], axis=1).mean() < 0.01
+    th, trans = smooth_motion(3, np.random.default_rng(3))
+    f = StreamingFitter(toy, FittingConfig(iters=5))
+    f.fit(_kp(toy.keypoints(th[0], None, trans[0])[0]))
+    conf = np.ones(26)
+    conf[ks] = 0.0
+    missing = f.fit(_kp(toy.keypoints(th[1], None, trans[1])[0], t=1, conf=conf))
+    assert np.linalg.norm(poses[1].keypoints_m[keep] - missing.keypoints_m[keep], axis=1).max() < 0.01
+    monkeypatch.setattr(sm, "GATE_FIRST_FRAC", 0.0)  # the old order: the re-init first
+    _, _, kama = _warm_frames_with_outliers(toy, 3, 1, 2, ks)
+    assert len(kama.calls) == 2
+
+
+def test_a_keypoint_gated_first_for_gate_first_hold_frames_lets_the_reinit_try(toy):
+    """Keypoints off on frame after frame may be where the body really is (a limb the warm start
+    cannot follow): gated first on GATE_FIRST_HOLD frames in a row, then the re-init from KAMA
+    gets its say again (with all keypoints), so a body that really moved is not locked out."""
+    ks = [HALPE_INDEX["l_wrist"], HALPE_INDEX["l_elbow"]]
+    hold = sm.GATE_FIRST_HOLD
+    _, _, kama = _warm_frames_with_outliers(toy, hold + 3, 1, hold + 3, ks)
+    assert len(kama.calls) == 2  # frame 0, and frame 1 + hold
+    assert (kama.calls[1][ks] > 0).all()  # from every keypoint, the held-out ones too
+
+
+def test_too_many_keypoints_off_are_not_gated_first(toy, monkeypatch):
+    """More than GATE_FIRST_FRAC of the keypoints off (a turn, not outliers): the re-init is
+    tried at once, as before."""
+    L = HALPE_INDEX
+    ks = [L[n] for n in ("l_wrist", "r_wrist", "l_elbow", "r_elbow", "l_ankle", "r_ankle", "l_knee")]
+    assert len(ks) > sm.GATE_FIRST_FRAC * 26
+    _, _, kama = _warm_frames_with_outliers(toy, 3, 1, 2, ks)
+    assert len(kama.calls) == 2
+
+
 def test_the_shape_is_fixed_after_exactly_shape_frames_tracked_frames(toy):
     """With shape_frames = 3 the betas change on the first three tracked frames and never
     after; a lost frame does not count; the precision stops growing with them."""
