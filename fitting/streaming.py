@@ -16,7 +16,8 @@ frame; the fitter keeps its own state (previous solution, running shape):
    "camera:<name>");
 5. a warm start that ends far from the keypoints (RMS above
    :data:`REINIT_RMS_M`, e.g. after a fast turn) is redone from KAMA, and the better
-   of the two fits is kept;
+   of the two fits is kept; where a few 3D outliers pulled it off (:data:`GATE_FIRST_FRAC`),
+   the frame is first fitted again without them;
 6. 3D keypoints farther than :data:`OUTLIER_M` from the fitted body's (a triangulation
    gone wrong) are dropped for the frame, with their 2D keypoints, and the frame fitted
    again from there;
