@@ -600,7 +600,7 @@ def _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, pr
             if not ((s_as > 1.0 and s_ex < ratio * s_as) or min(d_v0, d_v1) < ratio * d_as):
                 continue
             v = 1 if d_v0 <= d_v1 else 0
-        else:  # no prior for the group: the labels must fail and the body's handedness tell
+        else:  # no prior for the group: the labels mixed (below) and the body's handedness names the view
             if anatomy is None:
                 continue
             if left is None:
