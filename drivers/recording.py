@@ -43,7 +43,7 @@ its record's length still leads to the next record is skipped and named in
 ``damaged``; the chunks after it are read (one flipped byte costs one chunk, ~0.5 s,
 not the rest of the take). :func:`read_recording` skips a message that does not decode
 (a frame, depth image, mask, keypoints or pose: not an image, not JSON, a field missing
-or of the wrong type) with a warning, naming it (topic, log time, why) in the report's
+or of the wrong type, a time that is no int64 nanosecond count) with a warning, naming it (topic, log time, why) in the report's
 ``bad_messages``, as replay skips a bad frame; a ``/calibration`` that does not decode
 raises RecordingError naming the file, the message and what is wrong (every frame of the
 take would read as uncalibrated: a refinement would say "no calibration").
@@ -859,10 +859,15 @@ def payload_ns(payload: dict, fallback: int) -> int:
     overflowed the jump gate's int64 arithmetic, which ended the pipeline's fusion thread, and
     every later frame of that camera was dropped as out of order."""
     if "timestamp_ns" in payload:
-        ns = int(payload["timestamp_ns"])
-    else:
-        t = payload.get("timestamp")
-        ns = int(t["sec"]) * 1_000_000_000 + int(t["nsec"]) if t else int(fallback)
+        return _ns(payload["timestamp_ns"])
+    t = payload.get("timestamp")
+    return _ns(int(t["sec"]) * 1_000_000_000 + int(t["nsec"]) if t else fallback)
+
+
+def _ns(x) -> int:
+    """A recorded time as int64 nanoseconds: ValueError (NaN, out of range) or OverflowError
+    (infinite) for one that is none (see :func:`payload_ns`)."""
+    ns = int(x)
     if not 0 <= ns < 2**63:
         raise ValueError(f"time {ns} ns is out of range (0 to 2^63 - 1 ns)")
     return ns
@@ -871,7 +876,7 @@ def payload_ns(payload: dict, fallback: int) -> int:
 def decode_keypoints(p: dict) -> Keypoints2p5D:
     from mocapd.fitting.types import Keypoints2p5D
 
-    return Keypoints2p5D(camera=p["camera"], timestamp_ns=int(p["timestamp_ns"]), uv_px=_np(p["uv_px"]),
+    return Keypoints2p5D(camera=p["camera"], timestamp_ns=_ns(p["timestamp_ns"]), uv_px=_np(p["uv_px"]),
                          rel_depth=_np(p["rel_depth"]), conf=_np(p["conf"]), world_m=_np(p.get("world_m")),
                          presence=_unnum(p.get("presence", 1.0)), seq=int(p.get("seq", 0)))
 
@@ -881,7 +886,7 @@ def decode_keypoints3d(p: dict) -> Keypoints3D:
 
     cams = tuple(p.get("cameras") or ())
     uv = _np(p.get("uv_px"))
-    return Keypoints3D(timestamp_ns=int(p["timestamp_ns"]), xyz_m=_np(p["xyz_m"]), conf=_np(p["conf"]),
+    return Keypoints3D(timestamp_ns=_ns(p["timestamp_ns"]), xyz_m=_np(p["xyz_m"]), conf=_np(p["conf"]),
                        frame=p.get("frame", "world"), cameras=cams,
                        uv_px=uv.reshape(len(cams), -1, 2) if uv is not None else None,
                        uv_conf=_np(p.get("uv_conf")).reshape(len(cams), -1) if uv is not None else None,
@@ -891,7 +896,7 @@ def decode_keypoints3d(p: dict) -> Keypoints3D:
 def decode_pose(p: dict) -> BodyPose:
     from mocapd.fitting.types import BodyPose
 
-    return BodyPose(timestamp_ns=int(p["timestamp_ns"]), pose_aa=_np(p["pose_aa"]), betas=_np(p["betas"]),
+    return BodyPose(timestamp_ns=_ns(p["timestamp_ns"]), pose_aa=_np(p["pose_aa"]), betas=_np(p["betas"]),
                     trans_m=_np(p["trans_m"]), scale=_unnum(p["scale"]), joints_m=_np(p["joints_m"]),
                     keypoints_m=_np(p["keypoints_m"]), tracking=p.get("tracking", "tracking"),
                     frame=p.get("frame", "world"), seq=int(p.get("seq", 0)))

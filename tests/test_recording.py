@@ -652,6 +652,26 @@ def test_read_recording_skips_and_names_a_message_that_does_not_decode(tmp_path,
     assert rec.complete  # (the file's records are whole)
 
 
+@pytest.mark.parametrize("stamp", ["1180591620717411303424", "-1", "NaN", "Infinity"])
+@pytest.mark.parametrize("topic", ["/a/keypoints", "/keypoints3d", "/pose"])
+def test_a_recorded_time_that_is_no_int64_nanosecond_count_is_a_bad_message(tmp_path, frames, topic, stamp):
+    """Keypoints, 3D keypoints and poses took their timestamp_ns as int() gave it: a time of 2^70
+    ns or a negative one was read, and later overflowed the int64 arithmetic on times (numpy
+    arrays of them, the jump gate). Now such a message is skipped and named, as a frame time
+    outside 0 .. 2^63 - 1 ns is (NaN and infinity were refused by int() already)."""
+    good = tmp_path / "good.mcap"
+    with McapRecorder(good) as rec:
+        rec.write_keypoints(kp2("a", 1, 0))
+        rec.write_keypoints3d(kp3(1, 0))
+        rec.write_pose(pose(1, 0))
+    m = next(iter(iter_recording(good, topics={topic})))
+    data = json.dumps({**m.payload, "timestamp_ns": 0}).replace('"timestamp_ns": 0', f'"timestamp_ns": {stamp}')
+    path = _take_with_a_bad_message(tmp_path / "bad.mcap", frames, topic, m.schema, data.encode())
+    rec = read_recording(path)
+    assert len(rec.report.bad_messages) == 1 and rec.report.bad_messages[0].startswith(f"{topic} at 0.500 s: ")
+    assert not rec.keypoints and not rec.keypoints3d and not any(rec.poses.values()) and len(rec.frames["a"]) == 5
+
+
 @pytest.mark.parametrize("payload", [b"{not json", b'{"cameras": [{"name": "a"}]}'])
 def test_a_calibration_that_does_not_decode_is_refused_naming_file_and_message(tmp_path, frames, payload):
     """A /calibration that does not decode raised a bare KeyError. Skipping it would leave every
