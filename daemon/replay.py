@@ -390,14 +390,15 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     errors = pipe.source_errors
     if errors:
         raise MocapError("cannot replay: " + "; ".join(errors.values()))
-    incomplete, skipped = {}, {}
+    incomplete, skipped, skipped_depth = {}, {}, {}
     for name, srcs in sources.items():
         notes = [n for s in srcs if (n := getattr(s, "incomplete", None))]
         if notes:
             incomplete[name] = notes[0]
-        n_skip = max((getattr(s, "skipped", 0) for s in srcs), default=0)
-        if n_skip:
-            skipped[name] = n_skip
+        for key, counts in (("skipped", skipped), ("skipped_depth", skipped_depth)):
+            n_skip = max((getattr(s, key, 0) for s in srcs), default=0)
+            if n_skip:
+                counts[name] = n_skip
     timing = {}
     if arrived:
         timing["startup_s"] = arrived[0] - t0  # models, fitter, the first set through the stages
@@ -406,7 +407,7 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     return ReplayRun(results, [c.name for c in cfg.cameras], wall, pipe.stats(), pipe.metrics.summary(),
                      getattr(pipe, "recording_file", None),
                      {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete,
-                      "skipped": skipped, **timing},
+                      "skipped": skipped, "skipped_depth": skipped_depth, **timing},
                      pipe.calibration_in_use())
 
 
@@ -454,6 +455,9 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         rows.append((f"{name} ended early", note))
     for name, n in run.extra.get("skipped", {}).items():
         rows.append((f"{name} skipped", f"{n} frame(s) that do not decode (named in the log)"))
+    for name, n in run.extra.get("skipped_depth", {}).items():
+        rows.append((f"{name} depth skipped", f"{n} depth image(s) that do not decode, their frames "
+                                              "played without depth (named in the log)"))
     return rows
 
 

@@ -853,6 +853,15 @@ def decode_image(payload: dict, flags: int = cv2.IMREAD_COLOR) -> np.ndarray:
     return img
 
 
+def decode_depth(payload: dict) -> np.ndarray:
+    """A ``/<camera>/depth`` payload (16-bit PNG, millimetres) → metres, one value per pixel.
+    RecordingError for a colour PNG (read_recording and replay skip and name it alike)."""
+    mm = decode_image(payload, cv2.IMREAD_UNCHANGED)
+    if mm.ndim != 2:  # a colour PNG: no depth per pixel
+        raise RecordingError(f"a depth image has {mm.shape[2]} channels, not one")
+    return mm.astype(np.float32) * 1e-3
+
+
 def payload_ns(payload: dict, fallback: int) -> int:
     """A message's capture time (its payload's, else ``fallback``). ValueError for one outside
     0 .. 2^63 - 1 ns (the monotonic clock's int64 nanoseconds): a frame time of 2^70 passed on
@@ -1026,10 +1035,7 @@ def _decode_into(rec: Recording, m: RecordedMessage, images: bool, depth: dict, 
                                                         seq=int(p.get("seq", 0)), camera_model=rec.calibration.get(cam)))
     elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "depth":
         if images:
-            mm = decode_image(p, cv2.IMREAD_UNCHANGED)
-            if mm.ndim != 2:  # a colour PNG: no depth per pixel
-                raise RecordingError(f"a depth image has {mm.shape[2]} channels, not one")
-            depth[(parts[0], payload_ns(p, m.log_time_ns))] = mm.astype(np.float32) * 1e-3
+            depth[(parts[0], payload_ns(p, m.log_time_ns))] = decode_depth(p)
     elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "mask":
         if images:
             mk = decode_image(p, cv2.IMREAD_GRAYSCALE).astype(np.float32) / 255.0

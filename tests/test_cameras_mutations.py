@@ -814,12 +814,13 @@ def test_replayed_frames_carry_their_recorded_depth_in_metres(tmp_path):
 
 
 def test_a_depth_message_that_does_not_decode_costs_the_depth_not_the_frame(tmp_path):
-    """The frame plays without depth; ``skipped`` counts frames, and no frame was skipped."""
+    """The frame plays without depth; ``skipped`` counts frames, and no frame was skipped;
+    ``skipped_depth`` counts the depth image."""
     path = tmp_path / "d.mcap"
     _take_with_depth(path, 4, bad_depth={1})
     with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as cam:
         got = [cam.read(1.0) for _ in range(4)]
-        assert cam.skipped == 0
+        assert cam.skipped == 0 and cam.skipped_depth == 1
     assert [f.meta["recorded_seq"] for f in got] == [0, 1, 2, 3]
     assert got[1].depth_m is None and got[2].depth_m is not None
 
@@ -836,17 +837,29 @@ def test_a_depth_map_of_another_size_is_left_out_not_fatal_to_the_read(tmp_path)
     assert r.complete and len(r.frames["A"]) == 3 and all(f.depth_m is None for f in r.frames["A"])
 
 
-def test_a_depth_map_with_colour_channels_costs_the_depth_not_the_rest_of_the_take(tmp_path):
+def test_a_depth_map_with_colour_channels_costs_the_depth_not_the_rest_of_the_take(tmp_path, caplog):
     """A 3-channel PNG of the frame's size on /A/depth (a foreign writer): it was attached as
     depth, the Frame refused its (H, W, 3) shape and the ValueError left read(), so the
-    pipeline ended the camera there. Now the frames play without it."""
+    pipeline ended the camera there. Now the frames play without it. It was then dropped
+    unnamed and uncounted (read_recording names it in bad_messages): each is named once, as a
+    depth message that does not decode is, and counted in ``skipped_depth``, also when the
+    take loops."""
     path = tmp_path / "d.mcap"
     _take_with_depth(path, 3, depth_shape=(32, 32, 3))
+    caplog.set_level(logging.WARNING, logger="mocapd.cameras")
     with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as cam:
         got = [cam.read(1.0) for _ in range(3)]
-        assert cam.read(0.1) is None and cam.at_end and cam.skipped == 0
+        assert cam.read(0.1) is None and cam.at_end and cam.skipped == 0 and cam.skipped_depth == 3
     assert [f.meta["recorded_seq"] for f in got] == [0, 1, 2]
     assert all(f.depth_m is None for f in got)
+    named = camera_warnings(caplog, "/A/depth message")
+    assert len(named) == 3 and all("3 channels, not one" in r.getMessage() for r in named)
+    assert [f"(seq {i})" in r.getMessage() for i, r in enumerate(named)] == [True] * 3
+    caplog.clear()
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False, loop=True)) as cam:
+        got = [cam.read(1.0) for _ in range(9)]  # three passes
+        assert cam.skipped_depth == 3 and all(f.depth_m is None for f in got)
+    assert len(camera_warnings(caplog, "/A/depth message")) == 3
 
 
 @pytest.mark.parametrize("stamp", ['"timestamp_ns": Infinity', '"timestamp": {"sec": 1e400, "nsec": 0}',

@@ -515,6 +515,42 @@ def test_a_file_that_fails_mid_read_ends_its_camera_instead_of_replaying_again(t
     assert ("a ended early", note) in summary_rows(run)
 
 
+def test_a_colour_png_on_a_depth_topic_is_named_and_counted_in_the_summary(tmp_path, caplog):
+    """A recording's depth image of three channels (a foreign writer) was dropped by replay
+    without a word, while read_recording names it. Its frame still plays (without depth); the
+    image is named in the log and counted in the summary's "depth skipped" row."""
+    import base64
+    import logging
+
+    import cv2
+
+    from mocapd.daemon.config import CameraConfig
+    from mocapd.daemon.replay import summary_rows
+    from mocapd.drivers.cameras import open_camera
+    from mocapd.drivers.recording import McapRecorder
+
+    cfg_syn = CameraConfig(name="a", kind="synthetic", path="toy", width=96, height=72, realtime=False, depth=True)
+    with open_camera(cfg_syn) as cam:
+        frames = [cam.read(1.0) for _ in range(8)]
+    colour = base64.b64encode(cv2.imencode(".png", np.zeros((72, 96, 3), np.uint8))[1].tobytes()).decode()
+    path = tmp_path / "take.mcap"
+    with McapRecorder(path) as rec:
+        enc = rec._encode
+        rec._encode = lambda topic, p: enc(topic, {**p, "data": colour} if (topic, p.get("seq")) == ("/a/depth", 3)
+                                           else p)
+        for f in frames:
+            rec.write_frame(f)
+    cfg = replay_config([path], outputs=False)
+    with caplog.at_level(logging.WARNING, logger="mocapd.cameras"):
+        run, err = _in_thread(lambda: run_replay(cfg, fast=True, components=_real_video_components(FakeRig())), 60)
+    assert err is None and run.frames == 8
+    assert run.extra["skipped_depth"] == {"a": 1} and not run.extra["skipped"]
+    assert ("a depth skipped", "1 depth image(s) that do not decode, their frames played without depth "
+            "(named in the log)") in summary_rows(run)
+    named = [r.getMessage() for r in caplog.records if "/a/depth message" in r.getMessage()]
+    assert len(named) == 1 and "(seq 3)" in named[0] and "3 channels, not one" in named[0]
+
+
 def test_an_image_folder_with_a_bad_image_replays_the_rest_and_says_so(tmp_path):
     """A bad image raised a read error, reported as a camera "reconnecting"; the file
     source's read error now ends its camera, so the folder skips the bad image itself,

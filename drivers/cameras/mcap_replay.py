@@ -15,7 +15,9 @@ with file-time frames), so the first frame's time is the start instead. A trunca
 recording plays up to its last whole chunk, logs what was lost once and says so in
 ``incomplete``. A message that does not decode (an image that is not one, a payload that
 is not JSON, a time that is no int64 nanosecond count) is skipped with a warning naming the
-file, camera, seq and time, and counted in ``skipped``: the rest of the take plays.
+file, camera, seq and time, and counted in ``skipped``: the rest of the take plays. A depth
+image that does not decode (a colour PNG too: no depth per pixel) is named the same way and
+counted in ``skipped_depth``; its frame plays without depth.
 """
 
 from __future__ import annotations
@@ -23,7 +25,6 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from mocapd.daemon.errors import DeviceNotAvailable, RecordingError
@@ -35,6 +36,7 @@ from mocapd.drivers.recording import (
     camera_info_topic,
     decode_calibration,
     decode_camera_info,
+    decode_depth,
     decode_image,
     depth_topic,
     image_topic,
@@ -65,6 +67,8 @@ class McapCamera(_TimelineSource):
         self._from_rig_file = False  # the model came from /calibration (it has the extrinsics)
         #: frames skipped because their message does not decode (see the module docstring)
         self.skipped = 0
+        #: depth images skipped so (their frames play without depth)
+        self.skipped_depth = 0
         self._scan = None
         self._it = None
         self._peek = None
@@ -132,15 +136,13 @@ class McapCamera(_TimelineSource):
             nxt = self._peek
             if nxt is not None and nxt.topic == self._depth_topic and _ns_or_none(nxt) == t_rec:
                 self._next_msg()
-                try:
-                    mm = decode_image(nxt.payload, cv2.IMREAD_UNCHANGED)
+                try:  # a colour PNG (no depth per pixel) does not decode, as for read_recording
+                    d = decode_depth(nxt.payload)
                 except _UNDECODABLE as e:
                     self._skip(nxt, e)
-                    mm = None
-                # one value per pixel: a colour PNG of the frame's size would make the Frame
-                # refuse its depth and end the read
-                if mm is not None and mm.ndim == 2 and mm.shape == img.shape[:2]:
-                    depth = mm.astype(np.float32) * 1e-3
+                    d = None
+                if d is not None and d.shape == img.shape[:2]:
+                    depth = d
             if self._last_rec_ns is None:  # this camera's first frame
                 start = start_on_message_clock(self._start_ns, t_rec)
                 if self._start_ns is not None and start != self._start_ns:
@@ -158,6 +160,8 @@ class McapCamera(_TimelineSource):
             return
         if m.topic == self.topic:
             self.skipped += 1
+        elif m.topic == self._depth_topic:
+            self.skipped_depth += 1
         seq = m.payload.get("seq") if isinstance(m.payload, dict) else None
         log.warning("camera %s: recording %s: %s message at %.3f s (seq %s) does not decode (%s: %s); "
                     "skipped", self.name, self.cfg.path, m.topic, m.log_time_ns * 1e-9, seq,
