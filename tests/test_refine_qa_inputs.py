@@ -145,6 +145,19 @@ def test_a_message_that_does_not_decode_costs_that_message(tmp_path, toy_body):
         scene_from_recording(allbad, refine_cfg(tmp_path), max_side=24, body=toy_body)
 
 
+def test_a_bad_first_frame_is_named_once(tmp_path, toy_body, caplog):
+    """A camera's first frame is decoded once for the image size and again for its pose: one
+    that does not decode was warned about twice. Named once now; it is still no view."""
+    from mocapd.fitting.anerf.job import scene_from_recording
+
+    rec = make_recording(tmp_path / "take.mcap", toy_body, n_frames=3, garble={("/cam0/image", 0), ("/cam1/image", 1)})
+    with caplog.at_level(logging.WARNING, logger="mocapd"):
+        sc = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body)
+    assert sc.meta["seqs"] == [0, 1, 2] and sc.valid.tolist() == [[False, True], [True, False], [True, True]]
+    named = [r.getMessage() for r in caplog.records if "does not decode" in r.getMessage()]
+    assert len([m for m in named if "/cam0/image" in m]) == 1 and len([m for m in named if "/cam1/image" in m]) == 1
+
+
 def test_unwritable_output_folder_is_named(tmp_path, scene_file):
     from mocapd.fitting.anerf.job import run_job
 

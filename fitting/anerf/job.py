@@ -195,7 +195,8 @@ class _FrameIndex:
     each image in file order (``ts``) and the image size (``size``, of its first frame that
     decodes); ``decode`` then yields only the frames asked for, with their person masks. A
     message whose time does not read is no frame (in both passes, so frame numbers agree);
-    one whose image does not decode is skipped with a warning, as read_recording skips it."""
+    one whose image does not decode is skipped with a warning, as read_recording skips it
+    (once: a camera's first frames, decoded here for the size, are not decoded again)."""
 
     def __init__(self, path, rec):
         from mocapd.drivers.recording import UNDECODABLE, decode_image, iter_recording
@@ -204,6 +205,9 @@ class _FrameIndex:
         topics = [t for t in rec.topics if len(t.strip("/").split("/")) == 2 and t.endswith("/image")]
         ts: dict[str, list[int]] = {}
         self.size: dict[str, tuple[int, int]] = {}
+        #: (camera, frame number) of the images found here not to decode (named here once:
+        #: ``decode`` leaves them out rather than decoding and naming them again)
+        self._bad: set[tuple[str, int]] = set()
         for m in iter_recording(path, topics=set(topics)):
             if m.schema != "foxglove.CompressedImage" or (t := self._time(m)) is None:
                 continue
@@ -214,6 +218,7 @@ class _FrameIndex:
                     h, w = decode_image(m.payload).shape[:2]
                 except UNDECODABLE as e:
                     self._skip(m, e)
+                    self._bad.add((n, len(ts[n]) - 1))
                     continue
                 self.size[n] = (w, h)
         # a camera none of whose images decodes has no frames
@@ -256,7 +261,7 @@ class _FrameIndex:
             want_it = (n, count[n]) in want if kind == "image" else (n, t) in at and t in kp_ts.get(n, ())
             if kind == "image":
                 count[n] += 1
-            if not want_it:
+            if not want_it or (kind == "image" and (n, count[n] - 1) in self._bad):
                 continue
             try:
                 a = decode_image(m.payload, cv2.IMREAD_COLOR if kind == "image" else cv2.IMREAD_GRAYSCALE)
