@@ -1047,6 +1047,9 @@ class Pipeline:
 
     # -- sync: frames of one instant become one set --------------------------
     def _sync(self) -> None:
+        # frames waiting for the grouper, by (camera, id(frame)): the grouper hands back the
+        # very frames it was given, and one kept here cannot share its id with another; not by
+        # seq, which a reopened source starts at 0 again while its old frames may still wait
         pending: dict[tuple[str, int], tuple] = {}
         latest: dict[str, int] = {}
         finished: set[str] = set()
@@ -1081,7 +1084,7 @@ class Pipeline:
                                 latest.pop(jumped, None)
                             epoch = new
                         for cam, (f, tr) in frames.items():
-                            pending[(cam, f.seq)] = (f, tr)
+                            pending[(cam, id(f))] = (f, tr)
                             latest[cam] = f.timestamp_ns
                             self._arrival[cam] = time.monotonic()
                             if self.data_time:  # the files' own time: group and wait on it
@@ -1130,8 +1133,8 @@ class Pipeline:
         for fs in fsets:
             views = {}
             for cam, f in fs.frames.items():
-                if f is not None and (cam, f.seq) in pending:
-                    views[cam] = pending.pop((cam, f.seq))
+                if f is not None and (cam, id(f)) in pending:
+                    views[cam] = pending.pop((cam, id(f)))
             if views:
                 out.append(views)
         if pending and out:  # forget frames the grouper dropped (well older than the newest set)

@@ -990,3 +990,89 @@ def test_lossless_replay_gets_past_a_corrupt_pts(n_bad):
         # every one of cam1's later frames still makes its result once its clock is followed again
         seen = {r.keypoints["cam1"].seq for r in a if r.keypoints["cam1"] is not None}
         assert set(range(43 + 30, 160)) <= seen
+
+
+class _ReseqRig:
+    """cam0 sends its first frame, then waits for ``release``; cam1's first connection sends
+    seq 0..4 and fails, its second starts seq at 0 again on the same clock (ts goes on).
+    Both end at ``n`` frames of 10 ms each, stamped in file time from 0."""
+
+    PERIOD = 10_000_000
+
+    def __init__(self, n: int = 30):
+        self.n = n
+        self.release = threading.Event()
+        self.conns = 0
+
+    def open_camera(self, cfg, model=None):
+        rig = self
+
+        class Cam:
+            eof = False
+
+            def __init__(self):
+                self.conn = 0
+                if cfg.name == "cam1":
+                    rig.conns += 1
+                    self.conn = rig.conns
+                self.i = 0  # the frames this connection sent
+
+            def open(self):
+                return self
+
+            def read(self, timeout):
+                from mocapd.daemon.errors import DeviceIOError
+                from mocapd.drivers.frame import Frame
+
+                if self.conn == 1 and self.i == 5:
+                    raise DeviceIOError("cam1: cable pulled")
+                first = 5 if self.conn == 2 else 0  # the frame index (time) this connection starts at
+                k = first + self.i
+                if k >= rig.n:
+                    self.eof = True
+                    return None
+                if cfg.name == "cam0" and self.i == 1 and not rig.release.wait(timeout):
+                    return None
+                f = Frame(cfg.name, np.full((H, W, 3), k, np.uint8), k * rig.PERIOD, seq=self.i,
+                          camera_model=model, meta={"conn": self.conn})
+                self.i += 1
+                return f
+
+            def close(self):
+                pass
+
+        return Cam()
+
+
+def test_a_reopened_source_restarting_seq_does_not_take_a_pending_frame_s_place():
+    """Sync kept the frames waiting for the grouper by (camera, seq): a reopened source starts
+    seq at 0 again, so a frame of the new connection overwrote a still-pending one of the old
+    with the same seq (its clock went on, so nothing was re-anchored), and the old frame's set
+    was built from the new frame (and the new frame's set lacked it). Here cam1's old seq 1..4
+    are pending (cam0 waits) while the new connection sends its seq 0..4: every set still
+    pairs frames of one instant, and each of cam1's frames is in one set."""
+    from mocapd.drivers.cameras.grouping import FrameGrouper
+
+    rig = _ReseqRig()
+
+    class Grouper(FrameGrouper):
+        def push(self, frame, now_ns=None):
+            super().push(frame, now_ns)
+            if frame.camera == "cam1" and frame.meta.get("conn") == 2 and frame.seq == 4:
+                rig.release.set()  # the new connection's seq 0..4 are in sync: cam0 goes on
+
+    names = ["cam0", "cam1"]
+    res = []
+    comp = make_components(rig, [FakeSink(queue_len=1000)], FakeFitter(), calibration_for(names))
+    comp.make_grouper = Grouper
+    pipe = Pipeline(config(2, calibrated=True), comp, lossless=True, on_result=res.append)
+    pipe.start()
+    try:
+        assert pipe.wait_done(20)
+    finally:
+        pipe.stop(2)
+    assert rig.conns == 2 and rig.release.is_set()
+    pairs = [tuple(r.keypoints[c].timestamp_ns if r.keypoints[c] is not None else None for c in names)
+             for r in res]
+    want = [(k * rig.PERIOD, k * rig.PERIOD) for k in range(rig.n)]
+    assert pairs == want
