@@ -56,7 +56,7 @@ log = logging.getLogger(__name__)
 
 _POLL_S = 0.2  # how often idle stage threads look at their stop flags
 _DEAD_S = 0.5  # live multi-view: a camera silent this long no longer holds frame sets back
-_MAX_ADAPTED = 64  # (camera, frame size) calibrations kept (Pipeline._calibration_at)
+_MAX_ADAPTED = 64  # (camera, frame size) models kept, per cache (Pipeline._calibration_at, _uncalibrated)
 # frame timing (docs/architecture.md, "Daemon, frame order"): a frame stamped this far ahead
 # of its camera's last one waits for the next, which says whether the time really jumped (a
 # gap) or that one stamp was bad
@@ -767,7 +767,6 @@ class Pipeline:
         # frame sets fused, by how many views they held: a rig whose sets come in short (a camera
         # that cannot keep up) shows it here, not only in the pose quality
         self._set_views: dict[int, int] = {}
-        self._fov_models: dict = {}  # (camera, size) -> the field-of-view model of an uncalibrated camera
         fc = cfg.filter
         self._kp_filter = OneEuroFilter(fc.min_cutoff_hz, fc.beta, fc.d_cutoff_hz)
         self._kp_filter_frame: str | None = None
@@ -785,8 +784,11 @@ class Pipeline:
         # the rig as calibrated, never changed by the frames: a frame of another size gets a
         # model adapted from it (_calibration_at), so one odd frame costs no camera its calibration
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
-        self._calib_lock = threading.Lock()  # writers of _adapted (readers take the dict as it is)
+        # the two (camera, size) caches below are written from the source threads and the fusion:
+        # replaced whole under the lock, never changed, so a reader takes the dict as it is
+        self._calib_lock = threading.Lock()
         self._adapted: dict = {}  # (camera, (w, h)) -> the calibration adapted to it, None: it cannot be
+        self._fov_models: dict = {}  # (camera, (w, h)) -> the field-of-view model of an uncalibrated camera
         self._nonfinite_kp3d = 0
         self.workers = {c.name: _CameraWorker(self, c, self.calibration.get(c.name)) for c in cfg.cameras}
         self._src_alive = set(self.workers)
@@ -1335,13 +1337,21 @@ class Pipeline:
     def _uncalibrated(self, name: str, size_wh):
         """A camera without (a fitting) calibration: intrinsics from its ``hfov_deg``, made once
         per camera and frame size (it is asked for on every frame)."""
-        key = (name, tuple(size_wh))
-        cm = self._fov_models.get(key)
-        if cm is None:
-            from mocapd.calibration.camera import CameraModel
+        key = (name, (int(size_wh[0]), int(size_wh[1])))
+        cm = self._fov_models.get(key)  # a snapshot (see _calibration_at)
+        if cm is not None:
+            return cm
+        from mocapd.calibration.camera import CameraModel
 
-            cm = self._fov_models[key] = CameraModel.from_fov(name, key[1], self.workers[name].cfg.hfov_deg)
-        return cm
+        with self._calib_lock:
+            models = self._fov_models
+            if key not in models:
+                models = dict(models)
+                if len(models) >= _MAX_ADAPTED:  # a stream of odd sizes (corrupt frames) stays bounded
+                    del models[next(iter(models))]
+                models[key] = CameraModel.from_fov(name, key[1], self.workers[name].cfg.hfov_deg)
+                self._fov_models = models
+            return models[key]
 
     def _lift_best(self, good: dict, present: dict, calib: dict, ts: int, seq: int) -> Keypoints3D:
         # best single view: with a rig, a calibrated one first (a set lifted in one camera's own

@@ -815,6 +815,33 @@ def test_an_adaptable_size_is_adapted_from_the_calibration_not_from_the_last_ada
     np.testing.assert_allclose(tri[13]["cam1"].K[0, 0], 0.75 * calib.K[0, 0])
 
 
+def test_a_stream_of_odd_frame_sizes_keeps_the_field_of_view_models_bounded():
+    """A corrupt recording whose every frame comes at another size: each size of the
+    uncalibrated camera gets its field-of-view model, but only the newest _MAX_ADAPTED are kept
+    (the cache had grown by one model per size without limit). The cache is replaced whole,
+    never changed: the source and fusion threads that read it hold a dict nobody writes to."""
+    from mocapd.daemon.pipeline import _MAX_ADAPTED
+
+    n = _MAX_ADAPTED + 40
+    rig = FakeRig(fps=50, n_frames=n, file_time=True, size_fn=lambda cam, seq: (W + seq, H))
+    results = []
+    pipe = Pipeline(config(1), make_components(rig, [FakeSink(queue_len=1000)]), lossless=True,
+                    on_result=results.append)
+    pipe.start()
+    try:
+        assert pipe.wait_done(10)
+    finally:
+        pipe.stop(2)
+    assert len(results) == n
+    models = pipe._fov_models
+    assert len(models) == _MAX_ADAPTED
+    assert ("cam0", (W + n - 1, H)) in models and ("cam0", (W, H)) not in models  # the oldest went first
+    keys = list(models)
+    assert pipe._uncalibrated("cam0", (32, 24)).size_wh == (32, 24)
+    assert pipe._fov_models is not models and list(models) == keys  # a reader's dict did not change
+    assert len(pipe._fov_models) == _MAX_ADAPTED
+
+
 @pytest.mark.parametrize("lossless", [True, False])
 def test_lossless_pipeline_makes_its_sinks_lossless(lossless):
     """replay --fast: the file sinks wait for room instead of dropping (Sink.submit)."""
