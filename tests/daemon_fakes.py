@@ -45,12 +45,13 @@ class FakeRig:
         self.t0_ns = time.monotonic_ns()
 
     def open_camera(self, cfg, model=None):
-        return FakeCamera(self, cfg.name, model)
+        return FakeCamera(self, cfg.name, model, cfg.hfov_deg)
 
 
 class FakeCamera:
-    def __init__(self, rig: FakeRig, name: str, model):
+    def __init__(self, rig: FakeRig, name: str, model, hfov_deg: float = 60.0):
         self.rig, self.name, self.camera_model = rig, name, model
+        self.hfov_deg = hfov_deg
         self.seq = 0
         self.is_open = False
         self.eof = False
@@ -85,7 +86,7 @@ class FakeCamera:
                 time.sleep(min(delay, timeout))
             w, h = self.rig.size_fn(self.name, self.seq)
             f = Frame(self.name, np.full((h, w, 3), self.seq % 256, np.uint8), self._t0 + pts, seq=self.seq,
-                      meta={"pts_ns": pts, **self.rig.meta_fn(self.name, self.seq)})
+                      camera_model=self._model((w, h)), meta={"pts_ns": pts, **self.rig.meta_fn(self.name, self.seq)})
             self.seq += 1
             return f
         if self.rig.file_time:
@@ -103,10 +104,18 @@ class FakeCamera:
                 ts = self.rig.t0_ns + int(self.seq * period)
         w, h = self.rig.size_fn(self.name, self.seq)
         img = np.full((h, w, 3), self.seq % 256, np.uint8)
-        f = Frame(self.name, img, ts, seq=self.seq, camera_model=self.camera_model,
+        f = Frame(self.name, img, ts, seq=self.seq, camera_model=self._model((w, h)),
                   meta=self.rig.meta_fn(self.name, self.seq))
         self.seq += 1
         return f
+
+    def _model(self, size_wh):
+        # as CameraSource._deliver: every frame carries the model the camera was opened with,
+        # else the field of view's, made at the first frame's size and kept (a frame of another
+        # size is the pipeline's to give its own model, Pipeline._emit)
+        if self.camera_model is None:
+            self.camera_model = CameraModel.from_fov(self.name, size_wh, self.hfov_deg)
+        return self.camera_model
 
     def close(self):
         self.is_open = False
@@ -117,7 +126,7 @@ class GapRig(FakeRig):
     and came back)."""
 
     def open_camera(self, cfg, model=None):
-        cam = FakeCamera(self, cfg.name, model)
+        cam = FakeCamera(self, cfg.name, model, cfg.hfov_deg)
         read = cam.read
 
         def jumping(timeout):
@@ -141,7 +150,7 @@ class StampRig(FakeRig):
     def open_camera(self, cfg, model=None):
         import dataclasses
 
-        cam = FakeCamera(self, cfg.name, model)
+        cam = FakeCamera(self, cfg.name, model, cfg.hfov_deg)
         read = cam.read
 
         def stamped(timeout):

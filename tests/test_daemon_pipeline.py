@@ -646,6 +646,36 @@ def test_files_replayed_in_real_time_that_start_apart_still_form_complete_sets()
     assert full >= 0.8 * len(fitter.fits[3:]), fitter.fits
 
 
+@pytest.mark.parametrize("path", ["live", "file_time", "timeline"])
+def test_fake_cameras_attach_their_model_as_the_real_sources_do(path):
+    """The fakes' frames carry what a real source's carry (CameraSource._deliver): the model the
+    camera was opened with, else its field of view's, made at the first frame's size and kept.
+    The timeline path (files replayed in real time) attached none, so what a test saw through
+    the frames (the preview's skeleton, a lifted view) was not what a real source gives."""
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.daemon.config import validate_dict
+    from mocapd.drivers.cameras import open_camera
+
+    cfg = validate_dict({"cameras": [{"name": "cam0", "kind": "fake", "width": W, "height": H, "fps": 1000,
+                                      "realtime": False, "hfov_deg": 55.0}]}, "<test>").cameras[0]
+    kw = {"live": {}, "file_time": {"file_time": True}, "timeline": {"timeline": {}}}[path]
+    for given in (calibration_for(["cam0"])["cam0"], None):
+        real = open_camera(cfg, given, start=True)
+        fake = FakeRig(fps=1000, **kw).open_camera(cfg, given).open()
+        try:
+            for src in (real, fake):
+                a, b = src.read(1.0), src.read(1.0)
+                assert a.camera_model is b.camera_model, (src, given)
+                if given is not None:
+                    assert a.camera_model is given, src
+                else:
+                    np.testing.assert_array_equal(a.camera_model.K, CameraModel.from_fov("cam0", (W, H), 55.0).K)
+                    assert a.camera_model.size_wh == a.size_wh
+        finally:
+            real.close()
+            fake.close()
+
+
 def test_real_camera_driver_vanishes_and_returns():
     """The cameras' own fake device (real CameraSource base: reconnect with back-off)."""
     from mocapd.daemon.config import validate_dict
