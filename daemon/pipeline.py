@@ -901,6 +901,13 @@ class Pipeline:
         never drawn over another frame than their own."""
         self._dispatch.view.append(fn)
 
+    def world_model(self, frame):
+        """The model that places ``frame``'s view in the world frame of the rig: its camera's
+        calibration at the frame's size. None where that view is uncalibrated (a camera the
+        calibration lacks, a size it cannot fit), whatever model the frame itself carries (the
+        field of view's, with an identity pose: the world is not that camera's frame)."""
+        return self._calibration_at(frame.camera, frame.size_wh)
+
     def add_pose_listener(self, fn: Callable) -> None:
         """``fn(BodyPose)`` for every published pose (latest value)."""
         self._dispatch.pose.append(fn)

@@ -15,7 +15,8 @@ holds another back.
 Messages (JSON text frames), server → page:
 - ``{"type": "hello", "parents": [...24], "bones": [[a, b], ...], "estop": bool}``
 - ``{"type": "frame", "camera", "t_ns", "w", "h", "jpeg_b64", "kp": [[u, v, conf] x26] | null,
-  "skeleton": [[u, v] x24] | null}`` (pixel coordinates of the sent, scaled image)
+  "skeleton": [[u, v] x24] | null, "note": str | null}`` (pixel coordinates of the sent, scaled
+  image; ``note`` says why a pose's skeleton is not drawn on that view, e.g. it is uncalibrated)
 - ``{"type": "pose", "t_ns", "seq", "tracking", "frame", "joints": [[x, y, z] x24],
   "keypoints": [[x, y, z] x26], "latency_ms": float | null}``
 - ``{"type": "estop", "latched": bool}``
@@ -139,7 +140,7 @@ class PreviewServer:
         # A perceived frame goes out with its own keypoints and with the pose fitted from it
         # (matched by capture time) once that pose is there, or after MATCH_WAIT_S. Only the
         # newest view per camera is held: a full-size frame is megabytes.
-        self._views: dict[str, tuple] = {}  # camera -> (arrival_s, Frame, Keypoints2p5D | None)
+        self._views: dict[str, tuple] = {}  # camera -> (arrival_s, Frame, Keypoints2p5D | None, world model)
         self._poses: deque = deque(maxlen=64)
         self._last_pose = None
         self._pose_scheduled = False  # one pending hand-over to the server loop at most
@@ -188,12 +189,20 @@ class PreviewServer:
         self.stop()
 
     # ------------------------------------------------------------ publish (any thread, O(1))
-    def publish_view(self, frame, keypoints=None) -> None:
-        """A camera's newest perceived frame with its own 2D keypoints (None: no person).
-        Wire it to ``Pipeline.add_view_listener``."""
+    def publish_view(self, frame, keypoints=None, world_model=None) -> None:
+        """A camera's newest perceived frame with its own 2D keypoints (None: no person), and
+        ``world_model``: the rig's calibration of that camera at the frame's size, the only
+        model a world-frame pose is drawn through (None: the view is uncalibrated, and shows
+        its own keypoints only). Wired by :meth:`watch`."""
         with self._lock:
-            self._views[frame.camera] = (time.monotonic(), frame, keypoints)
+            self._views[frame.camera] = (time.monotonic(), frame, keypoints, world_model)
         self._wake.set()
+
+    def watch(self, pipeline) -> None:
+        """Feed the page from ``pipeline``: its perceived views, each with its world model
+        (``Pipeline.world_model``), and its poses."""
+        pipeline.add_view_listener(lambda f, kp: self.publish_view(f, kp, pipeline.world_model(f)))
+        pipeline.add_pose_listener(self.publish_pose)
 
     def publish_pose(self, pose) -> None:
         """Latest pose; sent at full rate, but a busy server loop gets only the newest
@@ -373,10 +382,10 @@ class PreviewServer:
         now = time.monotonic()
         out = {}
         with self._lock:
-            for cam, (arrived, f, kp) in list(self._views.items()):
+            for cam, (arrived, f, kp, world) in list(self._views.items()):
                 pose = self._pose_near(int(f.timestamp_ns))
                 if kp is None or pose is not None or now - arrived > MATCH_WAIT_S:
-                    out[cam] = (f, kp, pose if pose is not None else self._last_pose)
+                    out[cam] = (f, kp, pose if pose is not None else self._last_pose, world)
                     del self._views[cam]
         return out
 
@@ -394,9 +403,9 @@ class PreviewServer:
             next_t = time.monotonic() + self.jpeg_period_s
             if not self._clients:
                 continue
-            for cam, (frame, kp, pose) in todo.items():
+            for cam, (frame, kp, pose, world) in todo.items():
                 try:
-                    msg = self._frame_msg(frame, kp, pose)
+                    msg = self._frame_msg(frame, kp, pose, world)
                 except Exception:  # noqa: BLE001 - one bad frame must not end the preview
                     log.exception("preview: cannot encode a frame of %s", cam)
                     continue
@@ -404,7 +413,7 @@ class PreviewServer:
                     return  # the server has stopped
                 self.stats["frames_sent"] += 1
 
-    def _frame_msg(self, frame, kp, pose) -> str:
+    def _frame_msg(self, frame, kp, pose, world_model=None) -> str:
         img = frame.image_bgr
         h, w = img.shape[:2]
         s = min(1.0, self.jpeg_width / w)
@@ -420,23 +429,29 @@ class PreviewServer:
             ok = np.isfinite(uv).all(axis=1) & np.isfinite(conf)
             kp_list = np.round(np.column_stack([np.where(ok[:, None], uv, 0.0), np.where(ok, conf, 0.0)]),
                                2).tolist()
-        skel = None
-        cam = frame.camera_model
-        if pose is not None and cam is not None and pose.is_finite():
-            if pose.frame == f"camera:{frame.camera}":
-                X = np.asarray(pose.joints_m, np.float64)
+        skel = note = None
+        cam = X = None
+        if pose is not None and pose.is_finite():
+            if pose.frame == f"camera:{frame.camera}":  # lifted from this camera: its image's own model
+                cam, X = frame.camera_model, np.asarray(pose.joints_m, np.float64)
             elif pose.frame == "world":
-                X = cam.world_to_cam(pose.joints_m)
-            else:
-                X = None
-            # a body (partly) behind this camera cannot be drawn on it: OpenCV would mirror it
-            uv = cam.project_cam(X) if X is not None and (X[:, 2] > 0.05).all() else None
-            if uv is not None and np.isfinite(uv).all():
-                skel = np.round(uv * s, 1).tolist()
+                # only through the rig's calibration: the model an uncalibrated frame carries (its
+                # field of view, identity pose) would draw the world as if it were this camera's frame
+                cam = world_model
+                if cam is None:
+                    note = "uncalibrated: keypoints only"
+                else:
+                    X = cam.world_to_cam(pose.joints_m)
+            else:  # lifted in another camera's frame: nothing relates it to this one
+                note = f"pose in {pose.frame}: keypoints only"
+        # a body (partly) behind this camera cannot be drawn on it: OpenCV would mirror it
+        uv = cam.project_cam(X) if cam is not None and X is not None and (X[:, 2] > 0.05).all() else None
+        if uv is not None and np.isfinite(uv).all():
+            skel = np.round(uv * s, 1).tolist()
         return json.dumps({"type": "frame", "camera": frame.camera, "t_ns": int(frame.timestamp_ns),
                            "w": img.shape[1], "h": img.shape[0],
                            "jpeg_b64": base64.b64encode(buf.tobytes()).decode("ascii"),
-                           "kp": kp_list, "skeleton": skel})
+                           "kp": kp_list, "skeleton": skel, "note": note})
 
 
 @contextlib.contextmanager

@@ -372,8 +372,7 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     pipe = Pipeline(cfg, _replay_components(comp, budget, max_frames, sources), lossless=fast, data_time=True,
                     on_result=collect, recording_path=out_recording, calibration=calibration)
     if preview is not None:
-        pipe.add_view_listener(preview.publish_view)
-        pipe.add_pose_listener(preview.publish_pose)
+        preview.watch(pipe)
         if getattr(preview, "on_estop", False) is None:  # the page's button stops this replay's sinks
             preview.on_estop = pipe.estop
     t0 = time.perf_counter()

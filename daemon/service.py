@@ -297,8 +297,7 @@ class Service:
             if self.pipeline is not None:  # a reload: counters go on from the replaced pipeline's
                 p.metrics.carry_over(self.pipeline.metrics)
             if self.preview is not None:
-                p.add_view_listener(self.preview.publish_view)
-                p.add_pose_listener(self.preview.publish_pose)
+                self.preview.watch(p)
             p.start()
         except MocapError:
             raise

@@ -753,6 +753,44 @@ def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
     assert seen[-1] is seen[-2]  # one model for the camera, not one built per frame
 
 
+def test_the_preview_draws_a_world_pose_only_on_the_views_the_rig_calibrates():
+    """Three cameras, the calibration has cam0 and cam1, and cam1's frames are of a size it
+    cannot fit. Each view reaches the preview with the model that places it in the world
+    (Pipeline.world_model): cam0's calibration, none for cam1's odd frames and for cam2, whose
+    frames carry their field-of-view model (identity pose). The world pose is drawn on cam0
+    only; it had been drawn on the other two as if the world were their own frame."""
+    import json
+
+    from mocapd.daemon.preview import PreviewServer
+
+    n = 6
+    calib = calibration_for(["cam0", "cam1"])
+    rig = FakeRig(fps=50, n_frames=n, file_time=True,
+                  size_fn=lambda cam, seq: (W * 3, H) if cam == "cam1" else (W, H))
+    comp = make_components(rig, [FakeSink(queue_len=100)], FakeFitter(), calib)
+    pipe = Pipeline(config(3, calibrated=True), comp, lossless=True)
+    preview = PreviewServer(port=0)  # not started: what it would send is made from its slots
+    preview.watch(pipe)
+    pipe.start()
+    try:
+        assert pipe.wait_done(10)
+    finally:
+        pipe.stop(2)
+    views = {cam: v[1:] for cam, v in preview._views.items()}
+    assert set(views) == {"cam0", "cam1", "cam2"}
+    assert views["cam0"][2] is calib["cam0"] and views["cam1"][2] is None and views["cam2"][2] is None
+    assert all(f.seq == n - 1 and f.camera_model is not None for f, _, _ in views.values())
+    for cam, (f, kp, world) in views.items():
+        pose = preview._pose_near(f.timestamp_ns)
+        assert pose is not None and pose.frame == "world", cam
+        m = json.loads(preview._frame_msg(f, kp, pose, world))
+        assert m["kp"] is not None, cam
+        if cam == "cam0":
+            assert m["skeleton"] is not None and m["note"] is None
+        else:
+            assert m["skeleton"] is None and m["note"] == "uncalibrated: keypoints only", cam
+
+
 def _run_with_frame_sizes(size_fn, n_frames):
     """Two calibrated cameras, cam1's frames of ``size_fn(seq)``, replayed losslessly: what
     each set was triangulated with ({frame seq: {camera: model}}), the lifted sets' models

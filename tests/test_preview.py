@@ -190,10 +190,10 @@ def test_stop_while_a_frame_is_being_encoded_and_calls_after_stop(server, monkey
     encoding = threading.Event()
     encode = server._frame_msg
 
-    def slow_encode(frame, kp, pose):
+    def slow_encode(*args):
         encoding.set()
         server._thread.join(timeout=10)  # until the server loop has closed
-        return encode(frame, kp, pose)
+        return encode(*args)
 
     server._frame_msg = slow_encode
     with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
@@ -373,6 +373,40 @@ def test_skeleton_behind_the_camera_is_not_drawn(server):
         server.publish_view(f, kp)
         fr = recv_type(ws, "frame")
         assert fr["skeleton"] is None and fr["kp"][0] == [100.0, 100.0, 1.0]
+
+
+def test_a_world_pose_is_drawn_only_through_the_rig_calibration(server):
+    """A world-frame pose was drawn through the model the view's frame carries: for an
+    uncalibrated view (a size the calibration cannot fit, a camera it lacks) that is the field
+    of view's, with an identity pose, so the world was drawn as if it were that camera's frame,
+    a plausible skeleton in the wrong place. Such a view now shows its own keypoints only and
+    says so; a calibrated one is drawn through the rig's calibration (``world_model``)."""
+    a = 0.4
+    rig_cam = CAM.with_pose([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]], [0.3, 0, 0.5])
+    p = pose()
+    Jw = rig_cam.cam_to_world(p.joints_m)  # the figure 3 m in front of the rig's camera
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
+        recv_type(ws, "hello")
+        f, kp = frame_and_kp()  # the frame carries CAM: intrinsics, identity pose
+        server.publish_pose(BodyPose(f.timestamp_ns, p.pose_aa, p.betas, Jw[0], 1.0, Jw, p.keypoints_m,
+                                     frame="world"))
+        recv_type(ws, "pose")
+        server.publish_view(f, kp)  # no world model: uncalibrated
+        fr = recv_type(ws, "frame")
+        assert fr["skeleton"] is None and fr["kp"][0] == [100.0, 100.0, 1.0]
+        assert fr["note"] == "uncalibrated: keypoints only"
+        server.publish_view(f, kp, rig_cam)
+        fr = recv_type(ws, "frame")
+        assert fr["note"] is None
+        assert fr["skeleton"][20] == pytest.approx(CAM.project_cam(p.joints_m[20]).tolist(), abs=0.1)
+        # lifted in another camera's own frame: nothing places it in this one
+        f2 = Frame("cam0", f.image_bgr, f.timestamp_ns + 10**9, camera_model=CAM)
+        server.publish_pose(BodyPose(f2.timestamp_ns, p.pose_aa, p.betas, p.trans_m, 1.0, p.joints_m,
+                                     p.keypoints_m, frame="camera:cam1"))
+        recv_type(ws, "pose")
+        server.publish_view(f2, kp, rig_cam)
+        fr = recv_type(ws, "frame")
+        assert fr["skeleton"] is None and fr["note"] == "pose in camera:cam1: keypoints only"
 
 
 def test_serve_for_cli_prints_the_url_and_says_when_the_port_is_taken(capsys):

@@ -18,7 +18,7 @@ function camPanel(name) {
   div.append(canvas, label);
   $("cameras").append(div);
   const img = new Image();
-  const panel = { canvas, ctx: canvas.getContext("2d"), img, msg: null };
+  const panel = { canvas, ctx: canvas.getContext("2d"), img, label, msg: null };
   img.onload = () => drawCam(panel);
   state.cams[name] = panel;
   return panel;
@@ -27,6 +27,9 @@ function camPanel(name) {
 function drawCam(p) {
   const m = p.msg, c = p.canvas, ctx = p.ctx;
   if (c.width !== m.w || c.height !== m.h) { c.width = m.w; c.height = m.h; }
+  // why the skeleton is not drawn on this view (an uncalibrated one: the daemon sends none)
+  p.label.textContent = m.note ? `${m.camera} · ${m.note}` : m.camera;
+  p.label.classList.toggle("note", !!m.note);
   ctx.drawImage(p.img, 0, 0);
   if (m.skeleton) {                       // fitted skeleton, projected by the daemon
     ctx.strokeStyle = SKEL_COLOR; ctx.lineWidth = 3;
