@@ -646,6 +646,36 @@ def test_files_replayed_in_real_time_that_start_apart_still_form_complete_sets()
     assert full >= 0.8 * len(fitter.fits[3:]), fitter.fits
 
 
+@pytest.mark.parametrize("path", ["live", "file_time", "timeline"])
+def test_fake_cameras_attach_their_model_as_the_real_sources_do(path):
+    """The fakes' frames carry what a real source's carry (CameraSource._deliver): the model the
+    camera was opened with, else its field of view's, made at the first frame's size and kept.
+    The timeline path (files replayed in real time) attached none, so what a test saw through
+    the frames (the preview's skeleton, a lifted view) was not what a real source gives."""
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.daemon.config import validate_dict
+    from mocapd.drivers.cameras import open_camera
+
+    cfg = validate_dict({"cameras": [{"name": "cam0", "kind": "fake", "width": W, "height": H, "fps": 1000,
+                                      "realtime": False, "hfov_deg": 55.0}]}, "<test>").cameras[0]
+    kw = {"live": {}, "file_time": {"file_time": True}, "timeline": {"timeline": {}}}[path]
+    for given in (calibration_for(["cam0"])["cam0"], None):
+        real = open_camera(cfg, given, start=True)
+        fake = FakeRig(fps=1000, **kw).open_camera(cfg, given).open()
+        try:
+            for src in (real, fake):
+                a, b = src.read(1.0), src.read(1.0)
+                assert a.camera_model is b.camera_model, (src, given)
+                if given is not None:
+                    assert a.camera_model is given, src
+                else:
+                    np.testing.assert_array_equal(a.camera_model.K, CameraModel.from_fov("cam0", (W, H), 55.0).K)
+                    assert a.camera_model.size_wh == a.size_wh
+        finally:
+            real.close()
+            fake.close()
+
+
 def test_real_camera_driver_vanishes_and_returns():
     """The cameras' own fake device (real CameraSource base: reconnect with back-off)."""
     from mocapd.daemon.config import validate_dict
@@ -721,6 +751,44 @@ def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
         assert used.size_wh == (W, H) and not np.allclose(used.K, wrong.K)
         np.testing.assert_allclose(used.K, fov.K)
     assert seen[-1] is seen[-2]  # one model for the camera, not one built per frame
+
+
+def test_the_preview_draws_a_world_pose_only_on_the_views_the_rig_calibrates():
+    """Three cameras, the calibration has cam0 and cam1, and cam1's frames are of a size it
+    cannot fit. Each view reaches the preview with the model that places it in the world
+    (Pipeline.world_model): cam0's calibration, none for cam1's odd frames and for cam2, whose
+    frames carry their field-of-view model (identity pose). The world pose is drawn on cam0
+    only; it had been drawn on the other two as if the world were their own frame."""
+    import json
+
+    from mocapd.daemon.preview import PreviewServer
+
+    n = 6
+    calib = calibration_for(["cam0", "cam1"])
+    rig = FakeRig(fps=50, n_frames=n, file_time=True,
+                  size_fn=lambda cam, seq: (W * 3, H) if cam == "cam1" else (W, H))
+    comp = make_components(rig, [FakeSink(queue_len=100)], FakeFitter(), calib)
+    pipe = Pipeline(config(3, calibrated=True), comp, lossless=True)
+    preview = PreviewServer(port=0)  # not started: what it would send is made from its slots
+    preview.watch(pipe)
+    pipe.start()
+    try:
+        assert pipe.wait_done(10)
+    finally:
+        pipe.stop(2)
+    views = {cam: v[1:] for cam, v in preview._views.items()}
+    assert set(views) == {"cam0", "cam1", "cam2"}
+    assert views["cam0"][2] is calib["cam0"] and views["cam1"][2] is None and views["cam2"][2] is None
+    assert all(f.seq == n - 1 and f.camera_model is not None for f, _, _ in views.values())
+    for cam, (f, kp, world) in views.items():
+        pose = preview._pose_near(f.timestamp_ns)
+        assert pose is not None and pose.frame == "world", cam
+        m = json.loads(preview._frame_msg(f, kp, pose, world))
+        assert m["kp"] is not None, cam
+        if cam == "cam0":
+            assert m["skeleton"] is not None and m["note"] is None
+        else:
+            assert m["skeleton"] is None and m["note"] == "uncalibrated: keypoints only", cam
 
 
 def _run_with_frame_sizes(size_fn, n_frames):
@@ -813,6 +881,33 @@ def test_an_adaptable_size_is_adapted_from_the_calibration_not_from_the_last_ada
         assert models["cam1"].size_wh == size(seq), seq
         np.testing.assert_array_equal(models["cam1"].K, calib.for_image_size(size(seq)).K)
     np.testing.assert_allclose(tri[13]["cam1"].K[0, 0], 0.75 * calib.K[0, 0])
+
+
+def test_a_stream_of_odd_frame_sizes_keeps_the_field_of_view_models_bounded():
+    """A corrupt recording whose every frame comes at another size: each size of the
+    uncalibrated camera gets its field-of-view model, but only the newest _MAX_ADAPTED are kept
+    (the cache had grown by one model per size without limit). The cache is replaced whole,
+    never changed: the source and fusion threads that read it hold a dict nobody writes to."""
+    from mocapd.daemon.pipeline import _MAX_ADAPTED
+
+    n = _MAX_ADAPTED + 40
+    rig = FakeRig(fps=50, n_frames=n, file_time=True, size_fn=lambda cam, seq: (W + seq, H))
+    results = []
+    pipe = Pipeline(config(1), make_components(rig, [FakeSink(queue_len=1000)]), lossless=True,
+                    on_result=results.append)
+    pipe.start()
+    try:
+        assert pipe.wait_done(10)
+    finally:
+        pipe.stop(2)
+    assert len(results) == n
+    models = pipe._fov_models
+    assert len(models) == _MAX_ADAPTED
+    assert ("cam0", (W + n - 1, H)) in models and ("cam0", (W, H)) not in models  # the oldest went first
+    keys = list(models)
+    assert pipe._uncalibrated("cam0", (32, 24)).size_wh == (32, 24)
+    assert pipe._fov_models is not models and list(models) == keys  # a reader's dict did not change
+    assert len(pipe._fov_models) == _MAX_ADAPTED
 
 
 @pytest.mark.parametrize("lossless", [True, False])
