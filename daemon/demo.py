@@ -196,7 +196,11 @@ def render_overlay(video: Path, run, view: str, camera_model, body, out_video: P
         last = r
         small = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
         if r is not None:
-            if r.pose is not None and body is not None and camera_model is not None:
+            # a pose in the world frame, or in this view's own camera frame; one lifted in
+            # another camera's frame cannot be placed on this view (drawn there, it was a body
+            # in the wrong place)
+            placed = r.pose is not None and r.pose.frame in ("world", f"camera:{view}")
+            if placed and body is not None and camera_model is not None:
                 v = body.vertices(r.pose.pose_aa.reshape(1, 72), r.pose.betas, r.pose.trans_m[None], r.pose.scale)[0]
                 xc = camera_model.world_to_cam(v) if r.pose.frame == "world" else v
                 uv = camera_model.project_cam(xc) * scale

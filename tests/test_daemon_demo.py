@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
@@ -59,6 +60,12 @@ def test_overlay_draws_keypoints_and_mesh(tmp_path):
     u, v = np.round(cam.project_cam(joints[0:1])[0]).astype(int)
     assert changed[v - 5:v + 5, u - 5:u + 5].any()  # something drawn at the pelvis
     assert changed.mean() > 0.02 and cv2.imread(str(tmp_path / "s.png")) is not None
+    # a pose lifted in another camera's own frame is not drawn on this view (it was, as if in this
+    # camera's frame: a body in the wrong place); its keypoints still are
+    other = dataclasses.replace(pose, frame="camera:d")
+    run = ReplayRun([dataclasses.replace(r, pose=other) for r in results], ["c", "d"], 1.0, {}, {})
+    info = demo.render_overlay(vid, run, "c", cam, body, tmp_path / "o2.mp4", None, scale=1.0)
+    assert info == {"frames": 6, "with_keypoints": 6, "with_mesh": 0}
 
 
 @pytest.mark.slow
