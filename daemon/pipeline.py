@@ -65,6 +65,7 @@ HOLD_JUMP_NS = 1_000_000_000
 # this many: its clock went back, or the frame they are behind was stamped wrong; followed again
 REANCHOR_NS = 500_000_000
 REANCHOR_FRAMES = 3
+_CLOCK_JUMPED = object()  # in _CameraWorker._order's list: the camera's next frames are of a new epoch
 
 
 # ------------------------------------------------------------------ components
@@ -524,6 +525,11 @@ class _CameraWorker:
                         self._release_held()
                         log.info("camera %s: end of stream after %d frames", self.name, self.frames)
                         break
+                    # no next frame within the read's timeout: none is coming to contradict a held
+                    # one (a device gone silent; a CameraSource reconnects inside read and never
+                    # raises). A lossless replay decides on its files' data alone: its end does.
+                    if not p.lossless and not self._release_held():
+                        break
                     if time.monotonic() - self.last_frame_mono > self.cfg.read_timeout_s:
                         self.up = False
                     continue
@@ -538,10 +544,15 @@ class _CameraWorker:
                 n = self._driver_reconnects()
                 if n != self._src_reconnects:  # the driver reconnected on its own
                     self._src_reconnects, self._reopened = n, True
-                if not all(self._emit(*fd) for fd in self._order(f, due_ns)):
+                if not self._deliver(self._order(f, due_ns)):
                     break
                 backoff = 0.1  # frames flow again
         finally:
+            if self._held is not None and not p._abort.is_set():
+                try:  # intake stops: nothing can contradict a held frame any more (as at the end)
+                    self._release_held()
+                except Exception as e:
+                    _stage_error(f"camera {self.name} frame", e)
             self._close_src()
             self.up = False
             p._skew_done(self.name)
@@ -557,10 +568,11 @@ class _CameraWorker:
         n = st.get("reconnects", 0) if isinstance(st, dict) else getattr(st, "reconnects", 0)
         return n if isinstance(n, int) else 0
 
-    def _order(self, f, due_ns) -> list[tuple]:
-        """The frames (with their due times) to deliver now that ``f`` was read: a camera's
-        frames go on in time order, and one bad stamp or a clock that jumped does not blind
-        it (docs/architecture.md, "Daemon, frame order")."""
+    def _order(self, f, due_ns) -> list:
+        """The frames (with their due times) to deliver now that ``f`` was read, in order, and
+        ``_CLOCK_JUMPED`` where a new clock epoch begins (:meth:`_deliver`): a camera's frames go
+        on in time order, and one bad stamp or a clock that jumped does not blind it
+        (docs/architecture.md, "Daemon, frame order")."""
         ts = f.timestamp_ns
         out = []
         if self._reopened:  # a new connection may start a new clock: followed from its first frame
@@ -572,7 +584,7 @@ class _CameraWorker:
                 log.info("camera %s: reopened %.3f s behind its last frame: following its clock",
                          self.name, (last - ts) / 1e9)
                 self.reanchors += 1
-                self.pipe._clock_jumped(self.name)
+                out.append(_CLOCK_JUMPED)  # after the held frame, which is of the old clock
             self.last_ts = ts
             return [*out, (f, due_ns)]
         if self._held is not None:
@@ -605,7 +617,7 @@ class _CameraWorker:
                 self.out_of_order += 1
                 self._held = None
             self.reanchors += 1
-            self.pipe._clock_jumped(self.name)
+            out.append(_CLOCK_JUMPED)
         elif last is not None and ts - last > HOLD_JUMP_NS:
             self._held = (f, due_ns)
             return out
@@ -613,6 +625,16 @@ class _CameraWorker:
         self.last_ts = ts
         out.append((f, due_ns))
         return out
+
+    def _deliver(self, todo: list) -> bool:
+        """Emit what :meth:`_order` gave, in its order: a new clock epoch begins where it says,
+        after the frames of the old clock; False once closed."""
+        for fd in todo:
+            if fd is _CLOCK_JUMPED:
+                self.pipe._clock_jumped(self.name)
+            elif not self._emit(*fd):
+                return False
+        return True
 
     def _warn(self, msg: str, *args) -> None:
         """One line per episode (a dropped stamp, a run of frames behind), and no log spin."""

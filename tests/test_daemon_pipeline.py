@@ -1171,3 +1171,126 @@ def test_a_reopened_source_restarting_seq_does_not_take_a_pending_frame_s_place(
              for r in res]
     want = [(k * rig.PERIOD, k * rig.PERIOD) for k in range(rig.n)]
     assert pairs == want
+
+
+class _HookRig(FakeRig):
+    """A live FakeRig whose cam0 reads go through ``hook(cam, read, timeout)`` (the camera, its
+    plain read): a device that goes silent, reconnects on its own, restarts its clock."""
+
+    def __init__(self, hook, **kw):
+        super().__init__(**kw)
+        self.hook = hook
+
+    def open_camera(self, cfg, model=None):
+        from daemon_fakes import FakeCamera
+
+        cam = FakeCamera(self, cfg.name, model, cfg.hfov_deg)
+        cam.n = 0  # the frames this camera returned
+        if cfg.name == "cam0":
+            read = cam.read
+            cam.read = lambda timeout: self.hook(cam, read, timeout)
+        return cam
+
+
+def test_a_frame_held_on_a_camera_that_then_goes_silent_is_released():
+    """A frame stamped more than HOLD_JUMP_NS after its camera's last one waits for the next;
+    a device that then goes silent (a real CameraSource returns None and reconnects on its own,
+    it never raises) left it held for good: never delivered, or delivered minutes later, stale,
+    when the driver came back. Now a read that times out releases it."""
+    import dataclasses as dc
+
+    jump = 3 * 10**9
+
+    def hook(cam, read, timeout):
+        if cam.n > 30:  # silent: nothing within the read's timeout, again and again
+            time.sleep(timeout)
+            return None
+        f = read(timeout)
+        if f is None:
+            return None
+        cam.n += 1
+        return f if cam.n <= 30 else dc.replace(f, timestamp_ns=f.timestamp_ns + jump)
+
+    rig = _HookRig(hook, fps=100)
+    sink = FakeSink(queue_len=10000)
+    pipe = Pipeline(config(1), make_components(rig, [sink]))
+    pipe.start()
+    try:
+        assert wait_until(lambda: pipe.workers["cam0"].frames >= 30, 10)
+        assert wait_until(lambda: pipe.workers["cam0"].frames == 31, 3)
+        assert wait_until(lambda: any(p.timestamp_ns >= rig.t0_ns + jump for p in sink.received), 3)
+    finally:
+        assert pipe.stop(3)
+    assert pipe.workers["cam0"].out_of_order == 0
+
+
+def test_a_frame_held_across_a_driver_reconnect_stays_in_its_clock_epoch():
+    """A held frame (stamped > HOLD_JUMP_NS ahead) and then the driver reconnected on its own
+    with its clock restarted: the held frame went out after the new epoch began, so the stages
+    restarted on it, and the next frame, 15 s before it, went on in that same epoch (time
+    backwards through the filters and the tracking state). The held frame belongs to the old
+    clock: it goes out before the epoch changes."""
+    import dataclasses as dc
+
+    def hook(cam, read, timeout):
+        f = read(timeout)
+        if f is None:
+            return f
+        cam.n += 1
+        if cam.n <= 30:
+            return f
+        if cam.n == 31:
+            return dc.replace(f, timestamp_ns=f.timestamp_ns + 5 * 10**9)
+        if cam.n == 32:
+            cam.stats["reconnects"] += 1  # the driver came back on its own, clock restarted
+        return dc.replace(f, timestamp_ns=f.timestamp_ns - 10 * 10**9)
+
+    rig = _HookRig(hook, fps=100)
+    sink = FakeSink(queue_len=10000)
+    # lossless: the held frame and the next one both reach the fit (live, sync keeps the newer)
+    pipe = Pipeline(config(1, filter={"enabled": True, "target": "keypoints"}), make_components(rig, [sink]),
+                    lossless=True)
+    pipe.start()
+    try:
+        assert wait_until(lambda: pipe.workers["cam0"].reanchors == 1, 10)
+        assert wait_until(lambda: sum(p.timestamp_ns < rig.t0_ns for p in sink.received) > 20, 10)
+    finally:
+        assert pipe.stop(3)
+    ts = [p.timestamp_ns for p in sink.received]
+    back = [i for i in range(1, len(ts)) if ts[i] < ts[i - 1]]
+    assert len(back) == 1  # time went back once: where the new clock was followed
+    assert sink.received[back[0]].tracking == "reacquired"
+    assert ts[back[0] - 1] >= rig.t0_ns + 5 * 10**9  # the held frame went out, before that
+
+
+def test_a_frame_held_when_intake_stops_is_delivered():
+    """The stop of intake (shutdown) ended the source loop with a frame still held: it was
+    read, then lost without a count, though the stages drain what was read. Now it goes on
+    like a held frame at the end of a stream."""
+    import dataclasses as dc
+
+    pipe = None
+
+    def hook(cam, read, timeout):
+        f = read(timeout)
+        if f is None:
+            return f
+        cam.n += 1
+        if cam.n == 31:  # held
+            return dc.replace(f, timestamp_ns=f.timestamp_ns + 5 * 10**9)
+        if cam.n == 32:  # read as intake stops: it releases the held one and is held itself
+            pipe._stop_intake.wait(10)
+            return dc.replace(f, timestamp_ns=f.timestamp_ns + 10 * 10**9)
+        return f
+
+    rig = _HookRig(hook, fps=100)
+    res = []
+    pipe = Pipeline(config(1), make_components(rig, [FakeSink(queue_len=10000)]), lossless=True,
+                    on_result=res.append)
+    pipe.start()
+    assert wait_until(lambda: pipe.workers["cam0"].src.n == 32, 10)  # 31 held, 32 being read
+    assert pipe.workers["cam0"].frames == 30
+    assert pipe.stop(5)
+    assert pipe.workers["cam0"].frames == 32 and pipe.workers["cam0"].out_of_order == 0
+    assert res[-1].timestamp_ns >= rig.t0_ns + 10 * 10**9
+
