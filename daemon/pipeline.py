@@ -544,8 +544,13 @@ class _CameraWorker:
                 n = self._driver_reconnects()
                 if n != self._src_reconnects:  # the driver reconnected on its own
                     self._src_reconnects, self._reopened = n, True
-                if not self._deliver(self._order(f, due_ns)):
-                    break
+                try:
+                    if not self._deliver(self._order(f, due_ns)):
+                        break
+                except Exception as e:  # one frame the pipeline cannot take (a 0x0 image) ends no camera
+                    self.failures += 1
+                    _stage_error(f"camera {self.name} frame", e)
+                    continue
                 backoff = 0.1  # frames flow again
         finally:
             if self._held is not None and not p._abort.is_set():

@@ -1294,3 +1294,18 @@ def test_a_frame_held_when_intake_stops_is_delivered():
     assert pipe.workers["cam0"].frames == 32 and pipe.workers["cam0"].out_of_order == 0
     assert res[-1].timestamp_ns >= rig.t0_ns + 10 * 10**9
 
+
+def test_a_frame_that_cannot_get_a_camera_model_does_not_end_its_camera():
+    """A calibrated camera's empty (0x0) frame: no calibration fits it and no field-of-view
+    model can be made for it; the ValueError ended the camera's source thread (the camera
+    blind for the rest of the run). Now that frame is dropped and the camera goes on."""
+    names = ["cam0"]
+    rig = FakeRig(fps=100, size_fn=lambda cam, seq: (0, 0) if seq == 20 else (W, H))
+    sink = FakeSink(queue_len=10000)
+    pipe = Pipeline(config(1, calibrated=True), make_components(rig, [sink], FakeFitter(), calibration_for(names)))
+    pipe.start()
+    try:
+        assert wait_until(lambda: pipe.workers["cam0"].frames > 60, 10)
+        assert pipe.workers["cam0"].alive
+    finally:
+        assert pipe.stop(3)
