@@ -60,7 +60,8 @@ REINIT_RMS_M = 0.06
 OUTLIER_M = 0.2
 # A warm fit that ends far off (REINIT_RMS_M) because of a few such keypoints (at most this
 # fraction of the seen ones) is not redone from KAMA: those keypoints are gated first and the
-# frame refitted, and only a fit still far off is redone (from KAMA on the gated keypoints).
+# frame refitted, and only a fit still far off is redone (from KAMA on every keypoint, as if
+# none had been gated first: they were judged against a wrong fit).
 # Redoing it had cost a second solve on every frame with an outlier, and KAMA took its bone
 # directions from the outlier itself. A keypoint gated that way on GATE_FIRST_HOLD frames in a
 # row is not gated first again (the body may really be there: a limb the warm start cannot
@@ -453,6 +454,7 @@ class StreamingFitter:
         gated = None
         first = np.zeros(N_KP, dtype=bool)  # keypoints gated before the re-init check
         if warm and (rms := self._rms(st, fk, X, conf)) > REINIT_RMS_M:
+            warm_fit = (st, fk, fd, rms)
             if (gated := self._gate_outliers(st, fk, fd, GATE_FIRST_FRAC)) is not None:
                 first = (fd.conf > 0) & (gated.conf == 0)
                 if (self._gated_run[first] >= GATE_FIRST_HOLD).any():
@@ -469,10 +471,17 @@ class StreamingFitter:
                         st, fk = self._solve(st, gated)
                     fd = gated
                     rms = self._rms(st, fk, X, fd.conf)
+                    if rms > REINIT_RMS_M:
+                        # still far off without them: not a few outliers (a turn the warm start
+                        # cannot follow), and they were judged against a fit that was wrong:
+                        # the frame goes on as if nothing was gated first (the re-init from
+                        # every keypoint, then the outlier gate)
+                        st, fk, fd, rms = warm_fit
+                        gated, first = None, np.zeros_like(first)
             if rms > REINIT_RMS_M:
-                fd2 = FrameData(X, fd.conf, fd.views, shape_prior=sp)
-                st2, fk2 = self._solve(self._kama(X, fd.conf, timings), fd2)
-                if self._rms(st2, fk2, X, fd.conf) < rms:  # else the warm start stays: it fits better
+                fd2 = FrameData(X, conf, views, shape_prior=sp)
+                st2, fk2 = self._solve(self._kama(X, conf, timings), fd2)
+                if self._rms(st2, fk2, X, conf) < rms:  # else the warm start stays: it fits better
                     st, fk, fd = st2, fk2, fd2
         self._gated_run = np.where(first, self._gated_run + 1, 0)
         if self.cfg.iters > 0 and gated is None and (gated := self._gate_outliers(st, fk, fd)) is not None:

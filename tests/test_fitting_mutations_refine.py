@@ -231,6 +231,28 @@ def test_a_keypoint_gated_first_for_gate_first_hold_frames_lets_the_reinit_try(t
     assert (kama.calls[1][ks] > 0).all()  # from every keypoint, the held-out ones too
 
 
+def test_a_gated_first_fit_still_far_off_is_redone_from_every_keypoint(toy):
+    """A sudden turn (2 rad between two frames) that leaves only one keypoint farther than
+    OUTLIER_M from the warm fit: gated first, the refit without it is still above REINIT_RMS_M,
+    so that keypoint was judged against a wrong fit. The re-init is from every keypoint and
+    the result fits them all (before: from KAMA without it, and no gate after: it ended 7 cm
+    off)."""
+    th, trans = smooth_motion(2, np.random.default_rng(11))
+    th[1, 0] = rotmat_to_rotvec(rotvec_to_rotmat(np.array([0.0, 2.0, 0.0])) @ rotvec_to_rotmat(th[1, 0]))
+    xyz = [toy.keypoints(th[t], None, trans[t])[0] for t in range(2)]
+    f = StreamingFitter(toy, FittingConfig(iters=5))
+    f.kama = _CountingKama(f.kama)
+    f.fit(_kp(xyz[0]))
+    gates = []
+    gate = f._gate_outliers
+    f._gate_outliers = lambda *a: gates.append(r := gate(*a)) or r
+    p = f.fit(_kp(xyz[1], t=1))
+    assert gates and gates[0] is not None  # the case under test: one keypoint gated first
+    assert np.count_nonzero(gates[0].conf == 0) == 1
+    assert len(f.kama.calls) == 2 and (f.kama.calls[1] > 0).all()  # the re-init, from every keypoint
+    assert np.linalg.norm(p.keypoints_m - xyz[1], axis=1).max() < 0.01
+
+
 def test_too_many_keypoints_off_are_not_gated_first(toy, monkeypatch):
     """More than GATE_FIRST_FRAC of the keypoints off (a turn, not outliers): the re-init is
     tried at once, as before."""
