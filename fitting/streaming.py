@@ -113,12 +113,13 @@ def usable_keypoints(xyz, conf, min_conf: float = 0.0) -> tuple[np.ndarray, np.n
     seen = c > 0
     P = X[seen]
     if len(P):
-        # the common case, without the medians' ~40 us: the keypoints' box has a diagonal a
-        # body spans (so each is within reach of the median, which lies in the box) and lies
-        # within MAX_COORD_M of the origin
+        # the common case, without the medians' ~40 us: the keypoints' box lies within
+        # MAX_COORD_M of the origin and has a diagonal a body spans (so each is within reach of
+        # the median, which lies in the box); the bound first: a box of 1e308 sentinels
+        # overflowed the diagonal (a RuntimeWarning)
         lo, hi = P.min(0), P.max(0)
         e = hi - lo
-        if float(e @ e) <= BODY_REACH_M**2 and max(-float(lo.min()), float(hi.max())) <= MAX_COORD_M:
+        if max(-float(lo.min()), float(hi.max())) <= MAX_COORD_M and float(e @ e) <= BODY_REACH_M**2:
             return X, c, np.zeros(c.shape, dtype=bool)
     ok = seen & (np.abs(X).max(1) <= MAX_COORD_M)
     if np.count_nonzero(ok) >= MIN_KEYPOINTS:  # (fewer: the frame is lost anyway)

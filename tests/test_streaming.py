@@ -461,11 +461,13 @@ def test_keypoints_near_the_end_of_float_range_are_a_lost_frame(toy):
     assert np.linalg.norm(p1.keypoints_m - kp1.xyz_m, axis=1).mean() < 0.01
 
 
-@pytest.mark.parametrize("bad", ["all at 1e308", "all 1e6 m off", "22 at 1e6 m", "one 1e6 m off", "three 100 m off"])
+@pytest.mark.parametrize("bad", ["all at 1e308", "all 1e6 m off", "22 at 1e6 m", "one 1e6 m off", "three 100 m off",
+                                 "one at 1e308"])
 def test_keypoints_no_body_can_reach_neither_track_nor_move_the_pose(toy, bad):
     """On a warm frame, finite but absurd keypoints came out "tracking": all at ~1e308 m a held
     pose labelled tracking, all 1e6 m off a body 1000 km away, one keypoint 1e6 m off dragged
-    the body 1e5 m, three 100 m off 12 m (the outlier gate acts after the fit: too late). Now
+    the body 1e5 m, three 100 m off 12 m (the outlier gate acts after the fit: too late); one at
+    1e308 among a body overflowed the fast path's box diagonal (a FloatingPointError here). Now
     such keypoints are missing (MAX_COORD_M, BODY_REACH_M): with too few left the previous pose
     is held as "lost"; else the rest fit as if they were missing. Later frames are unharmed."""
     th, trans = _motion(5, seed=3)
@@ -473,8 +475,8 @@ def test_keypoints_no_body_can_reach_neither_track_nor_move_the_pose(toy, bad):
     p1 = [f.fit(_kp(toy, th[t], trans[t], t, frame="world")) for t in range(2)][-1]
     xyz = toy.keypoints(th[2], None, trans[2])[0]
     idx = {"all at 1e308": slice(None), "all 1e6 m off": slice(None), "22 at 1e6 m": slice(0, 22),
-           "one 1e6 m off": [5], "three 100 m off": [3, 7, 12]}[bad]
-    off = {"all at 1e308": 1e308, "three 100 m off": 100.0}.get(bad, 1e6)
+           "one 1e6 m off": [5], "three 100 m off": [3, 7, 12], "one at 1e308": [5]}[bad]
+    off = {"all at 1e308": 1e308, "one at 1e308": 1e308, "three 100 m off": 100.0}.get(bad, 1e6)
     x2 = xyz.copy()
     x2[idx] += off
     with np.errstate(all="raise"):  # (nothing overflows on the way either)
