@@ -493,6 +493,11 @@ class Anatomy(NamedTuple):
 
 HANDEDNESS_MIN = 0.3  # |cos| below which the body's left is not told (a lateral axis ~73 deg off)
 MIXED_RATIO = 0.1  # exchanged, a group that reprojects this much better had its labels mixed
+# |unit up x (the head's + the feet's unit forward)| below which the body's left is not told:
+# the cues lie along the up axis or cancel (bent forward looking ahead; prone, looking ahead,
+# toes pointed), and what is left of the cross product is noise. Upright, crouched, sitting or
+# lying on the back: 1.4-2
+LATERAL_MIN = 0.5
 
 
 def handedness(cams: list[CameraModel], uv: np.ndarray, conf: np.ndarray, anatomy: Anatomy,
@@ -505,7 +510,8 @@ def handedness(cams: list[CameraModel], uv: np.ndarray, conf: np.ndarray, anatom
     view names them; a person's left is up x forward (x left, y up, z forward: right-handed,
     as a calibration's world frame is). Each point needs two views above ``min_conf``; a cue
     that is missing gives None (either alone told the wrong side on 2 of 135 disagreeing
-    pairs of the Pose2Sim demo, the sum on none)."""
+    pairs of the Pose2Sim demo, the sum on none), and so does a forward along up or one whose
+    cues cancel (:data:`LATERAL_MIN`)."""
     def mid(pair):
         a, b = pair
         return (uv[:, a] + uv[:, b]) / 2, np.minimum(conf[:, a], conf[:, b])
@@ -524,9 +530,9 @@ def handedness(cams: list[CameraModel], uv: np.ndarray, conf: np.ndarray, anatom
     n = [np.linalg.norm(v) for v in [up, *fwd]]
     if not (np.isfinite(n).all() and min(n) > 1e-6):
         return None
-    left = np.cross(up, fwd[0] / n[1] + fwd[1] / n[2])
+    left = np.cross(up / n[0], fwd[0] / n[1] + fwd[1] / n[2])
     nl = np.linalg.norm(left)
-    return left / nl if nl > 1e-9 else None
+    return left / nl if nl >= LATERAL_MIN else None
 
 
 def _correct_swaps_two(cams, uv, conf, groups, min_conf, max_error_px, ratio, prior, swapped, anatomy=None):

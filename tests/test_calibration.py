@@ -513,6 +513,63 @@ def test_handedness_is_the_bodys_left_whatever_the_labels():
     assert handedness(cams, uv, conf, _anatomy()) is None
 
 
+def _posed(left, up, head, feet):
+    """Halpe-26 keypoints of a schematic body: lateral axis ``left``, hips to shoulders along
+    ``up``, the face (ears to nose) along ``head``, the feet (heels to toes) along ``feet``."""
+    X, c = np.zeros((26, 3)), np.array([0.0, 0.3, 0.0])
+
+    def pair(i, j, at, half):
+        X[i], X[j] = at + half * left, at - half * left
+
+    ears = c + 0.7 * up
+    heel = c - 0.95 * up
+    pair(11, 12, c, 0.1)
+    pair(5, 6, c + 0.5 * up, 0.18)
+    pair(3, 4, ears, 0.07)
+    X[0] = ears + 0.1 * head
+    pair(1, 2, ears + 0.08 * head + 0.02 * up, 0.03)
+    pair(13, 14, c - 0.45 * up, 0.1)
+    pair(15, 16, c - 0.9 * up, 0.1)
+    pair(24, 25, heel, 0.1)
+    pair(20, 21, heel + 0.2 * feet, 0.12)
+    pair(22, 23, heel + 0.18 * feet, 0.16)
+    pair(7, 8, c + 0.3 * up + 0.1 * head, 0.25)
+    pair(9, 10, c + 0.1 * up + 0.25 * head, 0.25)
+    X[17], X[18], X[19] = ears + 0.1 * up, c + 0.55 * up, c
+    return X
+
+
+def test_handedness_is_not_told_when_forward_lies_along_up_or_its_cues_cancel():
+    """up x forward is the body's left only where forward is across up: bent forward looking
+    ahead (face and feet along the trunk) or prone looking ahead with the toes pointed (face
+    and feet opposite) leave a cross product of noise, which named the wrong view of two
+    (bent: 106 of 120 exchanges). Not told, nothing is changed; upright, as before."""
+    from mocapd.calibration.triangulate import correct_swaps, handedness
+    from mocapd.daemon.pipeline import SWAP_GROUPS
+    from mocapd.fitting import rotations as rot
+
+    R = rot.rotvec_to_rotmat(np.array([0.0, 0.4, 0.0]))
+    L, U, F = R @ [1.0, 0, 0], R @ [0, 1.0, 0], R @ [0, 0, 1.0]
+    cams = ring_rig(4)[:2]
+    conf = np.full((2, 26), 0.9)
+    for name, (up, head, feet) in {"upright": (U, F, F), "bent": (F, F, F), "prone": (F, F, -F)}.items():
+        X = _posed(L, up, head, feet)
+        for seed in range(5):
+            uv = _observations(cams, X, 0.7, np.random.default_rng(seed))
+            left = handedness(cams, uv, conf, _anatomy())
+            if name == "upright":
+                assert left @ L > 0.99, left
+            else:
+                assert left is None, (name, seed, left)
+            for v in (0, 1):
+                bad = _exchanged(uv, v, SWAP_GROUPS[0])
+                out, _, sw = correct_swaps(cams, bad, conf, SWAP_GROUPS, anatomy=_anatomy())
+                if name == "upright":
+                    assert sw[v, 0] and sw.sum() == 1, (seed, v, sw)
+                else:
+                    assert not sw.any() and np.array_equal(out, bad), (name, seed, v, sw)
+
+
 def test_correct_swaps_two_views_without_a_prior_the_body_names_the_wrong_view():
     """With no prior (the first frame set, after a gap), the body's own handedness names which
     of two disagreeing views has the group the wrong way round; before, nothing was changed
