@@ -1031,8 +1031,9 @@ def _decode_into(rec: Recording, m: RecordedMessage, images: bool, depth: dict, 
         if images:
             cam = parts[0]
             img, ns = decode_image(p), payload_ns(p, m.log_time_ns)
-            rec.frames.setdefault(cam, []).append(Frame(camera=cam, image_bgr=img, timestamp_ns=ns,
-                                                        seq=int(p.get("seq", 0)), camera_model=rec.calibration.get(cam)))
+            fr = Frame(camera=cam, image_bgr=img, timestamp_ns=ns, seq=int(p.get("seq", 0)),
+                       camera_model=rec.calibration.get(cam))
+            rec.frames.setdefault(cam, []).append(fr)  # (decoded first: a bad one leaves no empty list)
     elif m.schema == "foxglove.CompressedImage" and len(parts) == 2 and parts[1] == "depth":
         if images:
             depth[(parts[0], payload_ns(p, m.log_time_ns))] = decode_depth(p)
@@ -1046,7 +1047,8 @@ def _decode_into(rec: Recording, m: RecordedMessage, images: bool, depth: dict, 
     elif m.schema == "mocapd.Keypoints3D":
         rec.keypoints3d.append(decode_keypoints3d(p))
     elif m.schema == "mocapd.SmplPose":
-        rec.poses.setdefault(m.topic, []).append(decode_pose(p))
+        pose = decode_pose(p)
+        rec.poses.setdefault(m.topic, []).append(pose)
 
 
 def read_recording(path: str | Path, *, images: bool = True) -> Recording:
@@ -1084,8 +1086,16 @@ def read_recording(path: str | Path, *, images: bool = True) -> Recording:
         for cam, frames in rec.frames.items():
             for i, fr in enumerate(frames):
                 d = depth.get((cam, fr.timestamp_ns))
-                if d is not None and d.shape == fr.image_bgr.shape[:2]:
-                    frames[i] = Frame(fr.camera, fr.image_bgr, fr.timestamp_ns, fr.seq, d, fr.camera_model, fr.meta)
+                if d is None:
+                    continue
+                if d.shape != fr.image_bgr.shape[:2]:  # no depth per pixel of its frame: named, as in replay
+                    h, w = fr.image_bgr.shape[:2]
+                    bad.append(f"{depth_topic(cam)} at {fr.timestamp_ns * 1e-9:.3f} s (its frame's time): a "
+                               f"{d.shape[1]}x{d.shape[0]} depth image for a {w}x{h} frame")
+                    if len(bad) <= 5:
+                        log.warning("recording %s: %s; skipped", rec.path, bad[-1])
+                    continue
+                frames[i] = Frame(fr.camera, fr.image_bgr, fr.timestamp_ns, fr.seq, d, fr.camera_model, fr.meta)
     rec.report = scan.report
     if len(bad) > 5:
         log.warning("recording %s: %d messages did not decode and were skipped", rec.path, len(bad))

@@ -862,6 +862,21 @@ def test_a_depth_map_with_colour_channels_costs_the_depth_not_the_rest_of_the_ta
     assert len(camera_warnings(caplog, "/A/depth message")) == 3
 
 
+def test_a_depth_map_of_another_size_than_its_frame_is_named_and_counted(tmp_path, caplog):
+    """A 16-bit depth PNG of 24x16 beside 32x32 frames: no depth per pixel of the frame, so the
+    frame plays without it, as before; it had been dropped unnamed and uncounted. Now it is named
+    once and counted in ``skipped_depth``, as a depth image that does not decode is."""
+    path = tmp_path / "d.mcap"
+    _take_with_depth(path, 3, depth_shape=(16, 24))
+    caplog.set_level(logging.WARNING, logger="mocapd.cameras")
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as cam:
+        got = [cam.read(1.0) for _ in range(3)]
+        assert cam.read(0.1) is None and cam.skipped == 0 and cam.skipped_depth == 3
+    assert all(f.depth_m is None for f in got)
+    named = camera_warnings(caplog, "/A/depth message")
+    assert len(named) == 3 and all("a 24x16 depth image for a 32x32 frame" in r.getMessage() for r in named)
+
+
 @pytest.mark.parametrize("stamp", ['"timestamp_ns": Infinity', '"timestamp": {"sec": 1e400, "nsec": 0}',
                                    '"timestamp_ns": 1180591620717411303424'])
 def test_a_frame_time_that_is_no_int64_nanosecond_count_is_skipped_and_the_take_plays_on(tmp_path, stamp):

@@ -650,6 +650,29 @@ def test_read_recording_skips_and_names_a_message_that_does_not_decode(tmp_path,
     assert len(rec.report.bad_messages) == 1 and rec.report.bad_messages[0].startswith(f"{topic} at 0.500 s: ")
     assert any("bad.mcap" in r.getMessage() and f"{topic} at 0.500 s" in r.getMessage() for r in caplog.records)
     assert rec.complete  # (the file's records are whole)
+    assert not rec.poses  # (a pose that does not decode leaves no empty list behind)
+
+
+def test_read_recording_names_a_depth_image_of_another_size_than_its_frame(tmp_path, frames):
+    """A depth map of 48x36 recorded with a 96x72 frame has no depth per pixel of it: the frame
+    is read without depth, as before, when the depth was dropped unnamed; now it is named in
+    report.bad_messages (at its frame's time), as replay names it."""
+    import dataclasses
+
+    path = tmp_path / "d.mcap"
+    with McapRecorder(path) as rec:
+        rec.write_calibration({"a": frames[0].camera_model}, frames[0].timestamp_ns)
+        for i, f in enumerate(frames):
+            rec.write_frame(dataclasses.replace(f, depth_m=None) if i == 2 else f)
+        mm = np.full((36, 48), 1500, np.uint16)  # (a foreign writer: a Frame refuses it)
+        data = json.dumps({"timestamp_ns": frames[2].timestamp_ns, "format": "png", "data": _b64(_png(mm))})
+        with rec._lock:
+            rec._add_locked("/a/depth", "foxglove.CompressedImage", data.encode(), frames[2].timestamp_ns)
+    rec = read_recording(path)
+    assert [f.depth_m is None for f in rec.frames["a"]] == [False, False, True, False, False]
+    assert len(rec.report.bad_messages) == 1
+    assert rec.report.bad_messages[0] == (f"/a/depth at {frames[2].timestamp_ns * 1e-9:.3f} s (its frame's time): "
+                                          "a 48x36 depth image for a 96x72 frame")
 
 
 @pytest.mark.parametrize("stamp", ["1180591620717411303424", "-1", "NaN", "Infinity"])
@@ -669,7 +692,7 @@ def test_a_recorded_time_that_is_no_int64_nanosecond_count_is_a_bad_message(tmp_
     path = _take_with_a_bad_message(tmp_path / "bad.mcap", frames, topic, m.schema, data.encode())
     rec = read_recording(path)
     assert len(rec.report.bad_messages) == 1 and rec.report.bad_messages[0].startswith(f"{topic} at 0.500 s: ")
-    assert not rec.keypoints and not rec.keypoints3d and not any(rec.poses.values()) and len(rec.frames["a"]) == 5
+    assert not rec.keypoints and not rec.keypoints3d and not rec.poses and len(rec.frames["a"]) == 5
 
 
 @pytest.mark.parametrize("payload", [b"{not json", b'{"cameras": [{"name": "a"}]}'])

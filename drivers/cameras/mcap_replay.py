@@ -16,8 +16,8 @@ recording plays up to its last whole chunk, logs what was lost once and says so 
 ``incomplete``. A message that does not decode (an image that is not one, a payload that
 is not JSON, a time that is no int64 nanosecond count) is skipped with a warning naming the
 file, camera, seq and time, and counted in ``skipped``: the rest of the take plays. A depth
-image that does not decode (a colour PNG too: no depth per pixel) is named the same way and
-counted in ``skipped_depth``; its frame plays without depth.
+image that does not decode (a colour PNG too: no depth per pixel), or of another size than its
+frame, is named the same way and counted in ``skipped_depth``; its frame plays without depth.
 """
 
 from __future__ import annotations
@@ -141,8 +141,11 @@ class McapCamera(_TimelineSource):
                 except _UNDECODABLE as e:
                     self._skip(nxt, e)
                     d = None
-                if d is not None and d.shape == img.shape[:2]:
-                    depth = d
+                if d is not None and d.shape != img.shape[:2]:  # no depth per pixel of this frame
+                    self._skip(nxt, RecordingError(f"a {d.shape[1]}x{d.shape[0]} depth image for a "
+                                                   f"{img.shape[1]}x{img.shape[0]} frame"))
+                    d = None
+                depth = d
             if self._last_rec_ns is None:  # this camera's first frame
                 start = start_on_message_clock(self._start_ns, t_rec)
                 if self._start_ns is not None and start != self._start_ns:
