@@ -413,6 +413,10 @@ class _CameraWorker:
         # the frames behind since the last delivered one ([first ts, latest ts, count])
         self.last_ts: int | None = None
         self._held: tuple | None = None
+        # a jump ahead is held beyond HOLD_JUMP_NS, or ten frame periods of a slower camera (at
+        # 0.5 fps every frame was held: live until a read timed out, in a lossless replay until
+        # the next frame came)
+        self._hold_ns = max(HOLD_JUMP_NS, int(10e9 / cfg.fps))
         self._behind_run: list | None = None
         self._reopened = False
         self._src_reconnects = 0
@@ -623,7 +627,7 @@ class _CameraWorker:
                 self._held = None
             self.reanchors += 1
             out.append(_CLOCK_JUMPED)
-        elif last is not None and ts - last > HOLD_JUMP_NS:
+        elif last is not None and ts - last > self._hold_ns:
             self._held = (f, due_ns)
             return out
         self._behind_run = None

@@ -1224,6 +1224,37 @@ def test_a_frame_held_on_a_camera_that_then_goes_silent_is_released():
     assert pipe.workers["cam0"].out_of_order == 0
 
 
+def test_a_slow_camera_s_frames_are_not_held_as_jumps_ahead():
+    """A camera configured at 0.5 fps: its frames come 2 s apart, more than HOLD_JUMP_NS, and each
+    was held as a jump ahead until the next one came (in a lossless replay; live, until a read
+    timed out). The hold now starts beyond ten of the camera's frame periods: three frames read,
+    three poses, while the camera waits for its fourth."""
+    import dataclasses as dc
+
+    gate = threading.Event()
+
+    def hook(cam, read, timeout):
+        if cam.n >= 3 and not gate.is_set():  # the fourth frame is not there yet
+            time.sleep(timeout)
+            return None
+        f = read(timeout)
+        if f is None:
+            return None
+        cam.n += 1
+        return dc.replace(f, timestamp_ns=rig.t0_ns + cam.n * 2 * 10**9)
+
+    rig = _HookRig(hook, fps=100)
+    sink = FakeSink(queue_len=1000)
+    cams = [{"name": "cam0", "kind": "fake", "fps": 0.5, "read_timeout_s": 0.2, "reconnect_max_s": 0.2}]
+    pipe = Pipeline(config(1, cameras=cams), make_components(rig, [sink]), lossless=True)
+    pipe.start()
+    try:
+        assert wait_until(lambda: len(sink.received) == 3, 10), len(sink.received)
+    finally:
+        gate.set()
+        assert pipe.stop(3)
+
+
 def test_a_frame_held_across_a_driver_reconnect_stays_in_its_clock_epoch():
     """A held frame (stamped > HOLD_JUMP_NS ahead) and then the driver reconnected on its own
     with its clock restarted: the held frame went out after the new epoch began, so the stages
