@@ -1094,7 +1094,8 @@ class Pipeline:
         latest: dict[str, int] = {}
         finished: set[str] = set()
         seq = 0
-        epoch = 0
+        epoch = 0  # the newest clock epoch seen; per camera, that of its last frame
+        cam_epoch: dict[str, int] = {}
         wait_s = _POLL_S if self._grouper is None else max(self.cfg.rig.max_set_wait_ms * 0.25e-3, 0.002)
         try:
             while True:
@@ -1113,17 +1114,21 @@ class Pipeline:
                     sets = [{cam: v} for cam, v in frames.items()]
                 else:
                     try:
-                        new = max((tr.epoch for _, tr in frames.values()), default=epoch)
-                        if new > epoch:  # a camera's clock jumped: the grouper forgets its old time
-                            for jumped in self._epoch_cams[epoch:new]:
-                                forget = getattr(self._grouper, "forget", None)
-                                if forget is not None:
-                                    forget(jumped)
-                                for k in [k for k in pending if k[0] == jumped]:
-                                    del pending[k]
-                                latest.pop(jumped, None)
-                            epoch = new
+                        epoch = max((tr.epoch for _, tr in frames.values()), default=epoch)
                         for cam, (f, tr) in frames.items():
+                            if tr.epoch > cam_epoch.get(cam, 0):
+                                if cam in self._epoch_cams[cam_epoch.get(cam, 0):tr.epoch]:
+                                    # this camera's clock jumped, and this is its first frame on
+                                    # the new one: the grouper forgets its old time now (not on
+                                    # another camera's first frame of the epoch, which may come
+                                    # with this camera's last frame on the old clock)
+                                    forget = getattr(self._grouper, "forget", None)
+                                    if forget is not None:
+                                        forget(cam)
+                                    for k in [k for k in pending if k[0] == cam]:
+                                        del pending[k]
+                                    latest.pop(cam, None)
+                                cam_epoch[cam] = tr.epoch
                             pending[(cam, id(f))] = (f, tr)
                             latest[cam] = f.timestamp_ns
                             self._arrival[cam] = time.monotonic()

@@ -1255,6 +1255,48 @@ def test_a_slow_camera_s_frames_are_not_held_as_jumps_ahead():
         assert pipe.stop(3)
 
 
+def test_the_grouper_forgets_a_jumped_camera_on_its_own_first_frame_of_the_new_clock():
+    """cam1's clock jumped (epoch 1); cam0's first frame of epoch 1 reaches sync together with
+    cam1's last frame on the old clock (one batch of the latest-value slots). The grouper forgot
+    cam1 on the batch's newest epoch, before cam1's old frame went in, so that frame sat in it
+    ahead of the new clock. Now cam1 is forgotten on its own first frame of epoch 1."""
+    from mocapd.daemon.pipeline import Trace
+    from mocapd.drivers.cameras.grouping import FrameGrouper
+    from mocapd.drivers.frame import Frame
+
+    events = []
+
+    class Grouper(FrameGrouper):
+        def push(self, frame, now_ns=None):
+            events.append(("push", frame.camera, frame.seq))
+            super().push(frame, now_ns)
+
+        def forget(self, camera):
+            events.append(("forget", camera))
+            super().forget(camera)
+
+    pipe = Pipeline(config(2), make_components(FakeRig(fps=100), [FakeSink()]))
+    pipe._grouper = Grouper(["cam0", "cam1"], 5.0, 50.0)
+    pipe._epoch_cams = ["cam1"]  # epoch 1 began with cam1's jump
+
+    def frame(cam, seq, ts, epoch):
+        tr = Trace(ts, ts, False)
+        tr.epoch = epoch
+        return Frame(cam, np.zeros((H, W, 3), np.uint8), ts, seq=seq), tr
+
+    pipe._sync_box.put("cam1", frame("cam1", 7, 10**9, 0))  # its last frame on the old clock
+    pipe._sync_box.put("cam0", frame("cam0", 8, 10**9 + 33_000_000, 1))
+    worker = threading.Thread(target=pipe._sync, daemon=True)
+    worker.start()
+    assert wait_until(lambda: len(events) >= 2, 5)
+    pipe._sync_box.put("cam1", frame("cam1", 0, 5_000_000, 1))  # its first on the new clock
+    assert wait_until(lambda: ("forget", "cam1") in events, 5)
+    pipe._sync_box.close()
+    worker.join(5)
+    i = events.index(("forget", "cam1"))
+    assert ("push", "cam1", 7) in events[:i] and ("push", "cam1", 0) in events[i:], events
+
+
 def test_a_frame_held_across_a_driver_reconnect_stays_in_its_clock_epoch():
     """A held frame (stamped > HOLD_JUMP_NS ahead) and then the driver reconnected on its own
     with its clock restarted: the held frame went out after the new epoch began, so the stages
