@@ -487,6 +487,34 @@ def _folder(path, n: int):
     return path
 
 
+def test_a_camera_that_stops_early_does_not_shorten_the_others_loop(tmp_path):
+    """On the shared timeline a 10-frame and an 8-frame camera wrap together, every 1 s. The
+    10-frame one stops (``--max-frames``, a file that stops decoding) before the 8-frame one
+    wraps a second time: its loop length left with it, and the 8-frame camera wrapped at its
+    own end, at 1.8 s, off the grid its frames had been on (a replay's rig test failed on it
+    about 1 run in 20, as the two source threads raced). The rig's loop length stays."""
+    import cv2
+
+    from mocapd.daemon.config import CameraConfig
+    from mocapd.drivers.cameras import open_camera
+
+    for name, n in (("A", 10), ("B", 8)):
+        d = tmp_path / name
+        d.mkdir()
+        for i in range(n):
+            cv2.imwrite(str(d / f"{i:04d}.png"), np.full((16, 16, 3), i * 20, np.uint8))
+    a, b = (open_camera(CameraConfig(name=n, kind="images", path=str(tmp_path / n), fps=10, realtime=False,
+                                     loop=True)).open() for n in "AB")  # fmt: skip
+    try:
+        a.read(1.0)
+        got = [b.read(1.0).meta["pts_ns"] // 1_000_000 for _ in range(9)]  # through its first wrap
+        a.close()  # stops before B's second wrap
+        got += [b.read(1.0).meta["pts_ns"] // 1_000_000 for _ in range(8)]
+    finally:
+        b.close()
+    assert got == [*range(0, 800, 100), *range(1000, 1800, 100), 2000]
+
+
 def test_a_rig_loops_alike_on_a_timeline_of_its_own_and_on_the_shared_one(tmp_path):
     """sync_timelines (``mocapd record``, the API) and the shared timeline (the daemon's and
     replay's sources, each opened by its own worker, meet there) are one mechanism: the same

@@ -50,8 +50,8 @@ class Timeline:
     given: a source that closes still counts); a source that was given none (the daemon's and
     replay's, each opened by its own worker) joins :data:`SHARED` at its first frame, the
     timeline of the sources open together: the first of them sets its epoch from that frame
-    (a late one catches up), one that closes leaves it, and it starts afresh when the last of
-    them has closed."""
+    (a late one catches up), one that closes leaves it (its loop length still counts for the
+    others), and it starts afresh when the last of them has closed."""
 
     def __init__(self, epoch_ns: int | None = None):
         self._lock = threading.Lock()
@@ -85,13 +85,17 @@ class Timeline:
         return end_ns if span is None else max(offset_ns + span, end_ns)
 
     def leave(self, src) -> None:
+        """``src`` closed. Its loop length still counts while others of the rig play on: a
+        source that ends early (``--max-frames``, a file that stops decoding) must not shorten
+        the others' loop (before, a 10-frame camera that stopped made an 8-frame one wrap at
+        its own end from then on, off the grid its frames had been on)."""
         if not self._open_together:
             return
         with self._lock:
             self._members.discard(id(src))
-            self._spans.pop(id(src), None)
             if not self._members:
                 self._epoch = None
+                self._spans.clear()
 
 
 #: the timeline of the file-like sources that were given none, open at the same time
