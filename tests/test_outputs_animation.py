@@ -709,7 +709,7 @@ def test_bvh_idle_flush_writes_the_held_last_frame_after_a_periodic_flush(tmp_pa
         def frames_on_disk():
             try:  # (the header's count is patched at each flush)
                 return len(parse_bvh((tmp_path / "idle.bvh").read_text())[2])
-            except (OSError, ValueError):
+            except (OSError, ValueError, IndexError):  # (read while the sink writes it: torn, try again)
                 return -1
 
         assert wait_for(lambda: frames_on_disk() == 60, 5.0)
