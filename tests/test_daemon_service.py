@@ -832,12 +832,14 @@ def test_hardware_without_a_control_socket_is_refused(tmp_path, monkeypatch, cap
 
 
 def _answers(sock) -> bool:
-    """The control socket is there and listening (its file appears at bind, before listen)."""
+    """The control socket is there and listening (its file appears at bind, before listen:
+    a connect then is refused, which send_command reports as DeviceNotAvailable)."""
     from mocapd.daemon.control import send_command
+    from mocapd.daemon.errors import DeviceNotAvailable
 
     try:
         return bool(sock.exists() and send_command("status", sock).get("ok"))
-    except OSError:
+    except (OSError, DeviceNotAvailable):
         return False
 
 
