@@ -791,14 +791,35 @@ def test_the_preview_draws_a_world_pose_only_on_the_views_the_rig_calibrates():
             assert m["skeleton"] is None and m["note"] == "uncalibrated: keypoints only", cam
 
 
+def _two_calibrated(rig, grouper=None):
+    """Components for two calibrated cameras of ``rig`` (cam0, cam1), optionally a grouper."""
+    comp = make_components(rig, [FakeSink(queue_len=1000)], FakeFitter(), calibration_for(["cam0", "cam1"]))
+    if grouper is not None:
+        comp.make_grouper = grouper
+    return comp
+
+
+def _replay(comp, timeout_s: float, cfg=None):
+    """``comp`` replayed losslessly to its end (two calibrated cameras unless ``cfg``):
+    (the stopped pipeline, its results)."""
+    results = []
+    pipe = Pipeline(cfg if cfg is not None else config(2, calibrated=True), comp, lossless=True,
+                    on_result=results.append)
+    pipe.start()
+    try:
+        assert pipe.wait_done(timeout_s)
+    finally:
+        pipe.stop(2)
+    return pipe, results
+
+
 def _run_with_frame_sizes(size_fn, n_frames):
     """Two calibrated cameras, cam1's frames of ``size_fn(seq)``, replayed losslessly: what
     each set was triangulated with ({frame seq: {camera: model}}), the lifted sets' models
     ({frame seq: model}), the results and the pipeline."""
-    names = ["cam0", "cam1"]
     rig = FakeRig(fps=50, n_frames=n_frames, file_time=True,
                   size_fn=lambda cam, seq: size_fn(seq) if cam == "cam1" else (W, H))
-    tri, lifted, results = {}, {}, []
+    tri, lifted = {}, {}
 
     def seq_of(uv):  # FakeDetector: the pattern moved by 0.01 px per frame
         return round((float(uv[0, 0]) - BASE_UV[0, 0]) / 0.01)
@@ -812,14 +833,9 @@ def _run_with_frame_sizes(size_fn, n_frames):
             lifted[seq_of(kp.uv_px)] = camera
         return fake_lift(kp, camera, **kw)
 
-    comp = make_components(rig, [FakeSink(queue_len=1000)], FakeFitter(), calibration_for(names))
+    comp = _two_calibrated(rig)
     comp.triangulate, comp.lift = triangulate, lift
-    pipe = Pipeline(config(2, calibrated=True), comp, lossless=True, on_result=results.append)
-    pipe.start()
-    try:
-        assert pipe.wait_done(10)
-    finally:
-        pipe.stop(2)
+    pipe, results = _replay(comp, 10)
     assert len(results) == n_frames
     return pipe, tri, lifted, results
 
@@ -892,14 +908,7 @@ def test_a_stream_of_odd_frame_sizes_keeps_the_field_of_view_models_bounded():
 
     n = _MAX_ADAPTED + 40
     rig = FakeRig(fps=50, n_frames=n, file_time=True, size_fn=lambda cam, seq: (W + seq, H))
-    results = []
-    pipe = Pipeline(config(1), make_components(rig, [FakeSink(queue_len=1000)]), lossless=True,
-                    on_result=results.append)
-    pipe.start()
-    try:
-        assert pipe.wait_done(10)
-    finally:
-        pipe.stop(2)
+    pipe, results = _replay(make_components(rig, [FakeSink(queue_len=1000)]), 10, config(1))
     assert len(results) == n
     models = pipe._fov_models
     assert len(models) == _MAX_ADAPTED
@@ -1064,14 +1073,8 @@ def test_lossless_replay_gets_past_a_corrupt_pts(n_bad):
     from mocapd.drivers.cameras.grouping import FrameGrouper
 
     def once():
-        res = []
         rig = StampRig(_bad_stamps("cam1", 40, n_bad, AHEAD_NS), fps=60, n_frames=160, file_time=True)
-        comp = make_components(rig, [FakeSink(queue_len=1000)], FakeFitter(), calibration_for(["cam0", "cam1"]))
-        comp.make_grouper = FrameGrouper
-        pipe = Pipeline(config(2, calibrated=True), comp, lossless=True, on_result=res.append)
-        pipe.start()
-        assert pipe.wait_done(20)
-        pipe.stop(2)
+        pipe, res = _replay(_two_calibrated(rig, FrameGrouper), 20)
         return res, pipe.stats()["cameras"]["cam1"]
 
     (a, st), (b, _) = once(), once()
@@ -1157,15 +1160,7 @@ def test_a_reopened_source_restarting_seq_does_not_take_a_pending_frame_s_place(
                 rig.release.set()  # the new connection's seq 0..4 are in sync: cam0 goes on
 
     names = ["cam0", "cam1"]
-    res = []
-    comp = make_components(rig, [FakeSink(queue_len=1000)], FakeFitter(), calibration_for(names))
-    comp.make_grouper = Grouper
-    pipe = Pipeline(config(2, calibrated=True), comp, lossless=True, on_result=res.append)
-    pipe.start()
-    try:
-        assert pipe.wait_done(20)
-    finally:
-        pipe.stop(2)
+    _, res = _replay(_two_calibrated(rig, Grouper), 20)
     assert rig.conns == 2 and rig.release.is_set()
     pairs = [tuple(r.keypoints[c].timestamp_ns if r.keypoints[c] is not None else None for c in names)
              for r in res]
@@ -1192,6 +1187,23 @@ class _HookRig(FakeRig):
         return cam
 
 
+def _silent_or_stamped(silent, stamp):
+    """A _HookRig hook: nothing within the read's timeout while ``silent(cam)``, else the next
+    frame, counted in ``cam.n``, as ``stamp(cam.n, frame)`` gives it."""
+
+    def hook(cam, read, timeout):
+        if silent(cam):
+            time.sleep(timeout)
+            return None
+        f = read(timeout)
+        if f is None:
+            return None
+        cam.n += 1
+        return stamp(cam.n, f)
+
+    return hook
+
+
 def test_a_frame_held_on_a_camera_that_then_goes_silent_is_released():
     """A frame stamped more than HOLD_JUMP_NS after its camera's last one waits for the next;
     a device that then goes silent (a real CameraSource returns None and reconnects on its own,
@@ -1201,17 +1213,9 @@ def test_a_frame_held_on_a_camera_that_then_goes_silent_is_released():
 
     jump = 3 * 10**9
 
-    def hook(cam, read, timeout):
-        if cam.n > 30:  # silent: nothing within the read's timeout, again and again
-            time.sleep(timeout)
-            return None
-        f = read(timeout)
-        if f is None:
-            return None
-        cam.n += 1
-        return f if cam.n <= 30 else dc.replace(f, timestamp_ns=f.timestamp_ns + jump)
-
-    rig = _HookRig(hook, fps=100)
+    rig = _HookRig(_silent_or_stamped(lambda cam: cam.n > 30,  # then silent, again and again
+                                      lambda n, f: f if n <= 30 else dc.replace(f, timestamp_ns=f.timestamp_ns + jump)),
+                   fps=100)  # fmt: skip
     sink = FakeSink(queue_len=10000)
     pipe = Pipeline(config(1), make_components(rig, [sink]))
     pipe.start()
@@ -1233,17 +1237,9 @@ def test_a_slow_camera_s_frames_are_not_held_as_jumps_ahead():
 
     gate = threading.Event()
 
-    def hook(cam, read, timeout):
-        if cam.n >= 3 and not gate.is_set():  # the fourth frame is not there yet
-            time.sleep(timeout)
-            return None
-        f = read(timeout)
-        if f is None:
-            return None
-        cam.n += 1
-        return dc.replace(f, timestamp_ns=rig.t0_ns + cam.n * 2 * 10**9)
-
-    rig = _HookRig(hook, fps=100)
+    rig = _HookRig(_silent_or_stamped(lambda cam: cam.n >= 3 and not gate.is_set(),  # the fourth is not there yet
+                                      lambda n, f: dc.replace(f, timestamp_ns=rig.t0_ns + n * 2 * 10**9)),
+                   fps=100)  # fmt: skip
     sink = FakeSink(queue_len=1000)
     cams = [{"name": "cam0", "kind": "fake", "fps": 0.5, "read_timeout_s": 0.2, "reconnect_max_s": 0.2}]
     pipe = Pipeline(config(1, cameras=cams), make_components(rig, [sink]), lossless=True)
