@@ -452,14 +452,13 @@ class StreamingFitter:
         fd = FrameData(X, conf, views, theta_prev=init.theta if warm else None, shape_prior=sp)
         t1 = time.perf_counter()
         st, fk = self._solve(init, fd)
-        gated = None
-        first = np.zeros(N_KP, dtype=bool)  # keypoints gated before the re-init check
+        gated = None  # the frame's data with keypoints gated before the re-init check (first)
         if warm and (rms := self._rms(st, fk, X, conf)) > REINIT_RMS_M:
             warm_fit = (st, fk, fd, rms)
             if (gated := self._gate_outliers(st, fk, fd, GATE_FIRST_FRAC)) is not None:
                 first = (fd.conf > 0) & (gated.conf == 0)
                 if (self._gated_run[first] >= GATE_FIRST_HOLD).any():
-                    gated, first = None, np.zeros_like(first)
+                    gated = None
                 else:  # a few outliers pulled the fit off: the frame fitted without them, from
                     # the warm start (not from where they had pulled it)
                     st, fk = self._solve(init, gated)
@@ -478,13 +477,16 @@ class StreamingFitter:
                         # the frame goes on as if nothing was gated first (the re-init from
                         # every keypoint, then the outlier gate)
                         st, fk, fd, rms = warm_fit
-                        gated, first = None, np.zeros_like(first)
+                        gated = None
             if rms > REINIT_RMS_M:
                 fd2 = FrameData(X, conf, views, shape_prior=sp)
                 st2, fk2 = self._solve(self._kama(X, conf, timings), fd2)
                 if self._rms(st2, fk2, X, conf) < rms:  # else the warm start stays: it fits better
                     st, fk, fd = st2, fk2, fd2
-        self._gated_run = np.where(first, self._gated_run + 1, 0)
+        if gated is not None:  # the runs of the keypoints gated first go on, the others end
+            self._gated_run = np.where(first, self._gated_run + 1, 0)
+        else:  # (in place: no per-frame arrays on the common path)
+            self._gated_run[:] = 0
         if self.cfg.iters > 0 and gated is None and (gated := self._gate_outliers(st, fk, fd)) is not None:
             fd = gated
             st, fk = self._solve(st, fd)
