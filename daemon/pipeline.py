@@ -420,6 +420,7 @@ class _CameraWorker:
         self._behind_run: list | None = None
         self._reopened = False
         self._src_reconnects = 0
+        self._late_closed = 0  # frames closed sources skipped past their time (realtime files)
         self.out_of_order = 0  # frames dropped for their timestamp
         self.reanchors = 0  # times this camera's clock was followed back (or past a bad stamp)
         self._episodes = 0
@@ -461,12 +462,13 @@ class _CameraWorker:
         return src
 
     def _close_src(self) -> None:
-        if self.src is not None:
+        src, self.src = self.src, None
+        if src is not None:
+            self._late_closed += getattr(src, "late_skipped", 0)
             try:
-                self.src.close()
+                src.close()
             except Exception as e:
                 log.debug("camera %s: close failed: %s", self.name, e)
-            self.src = None
 
     def _source(self) -> None:
         p = self.pipe
@@ -730,6 +732,12 @@ class _CameraWorker:
                 if p._recorder is not None:
                     p._recorder.put("write_keypoints", kp)
             p._perc_results.put((self.name, _View(f, kp, trace)))
+
+    @property
+    def late_skipped(self) -> int:
+        """Frames this camera's file sources skipped undecoded, past their time in realtime
+        play (``files.MAX_LATE_RUN_S``)."""
+        return self._late_closed + getattr(self.src, "late_skipped", 0)
 
     def stats(self) -> dict:
         failures, reconnects = self.failures, self.reconnects
@@ -1648,6 +1656,8 @@ class Pipeline:
         drops = {f"sync:{n}": self._sync_box.drops.get(n, 0) for n in self.workers}
         # frames dropped for their timestamp (behind their camera's last one, or a bad stamp ahead)
         drops.update({f"order:{n}": w.out_of_order for n, w in self.workers.items()})
+        # frames a file source played in real time skipped, being past their time
+        drops.update({f"late:{n}": w.late_skipped for n, w in self.workers.items()})
         drops["sets"] = self._set_box.drops  # frame sets perception had no time for
         drops["fusion"] = self._fusion_box.drops
         drops["fit"] = self._fit_box.drops

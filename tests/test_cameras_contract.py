@@ -230,6 +230,80 @@ def test_mcap_replay_keeps_recorded_spacing_and_calibration(tmp_path):
     assert np.array_equal(frames[5].image_bgr, rec.frames["cam"][5].image_bgr)
 
 
+def _realtime(kind, path, fps=FPS, **kw):
+    return open_camera(CameraConfig(name="c", kind=kind, path=str(path), fps=fps, **kw)).open()
+
+
+@pytest.mark.parametrize("realtime", [True, False])
+def test_a_file_read_late_in_real_time_drops_the_frames_past_their_time(tmp_path, monkeypatch, realtime):
+    """Played in real time, a file source read late (or decoding slower than its rate) gave
+    every frame, each later than the last: its lag grew for as long as it played (2 views of
+    the demo on 2 cores: ~0.4 s behind after 8 s, and growing). Now it drops the frames
+    already past, undecoded, as a camera that is not read in time does; played as fast as
+    read (realtime = false), it still gives every frame."""
+    folder = _images(tmp_path / "imgs")
+    reads = []
+    imread = cv2.imread
+    monkeypatch.setattr(cv2, "imread", lambda p, *a: reads.append(p) or imread(p, *a))
+    src = _realtime("images", folder, realtime=realtime)
+    first = src.read(1.0)
+    time.sleep(8.5 / FPS)                                   # 8 frames come due meanwhile
+    f = src.read(1.0)
+    src.close()
+    i = f.meta["index"]
+    if not realtime:
+        assert i == 1 and src.late_skipped == 0 and len(reads) == 2
+        return
+    assert 7 <= i <= 9 and src.late_skipped == i - 1
+    assert len(reads) == 2                                  # the skipped images were not decoded
+    assert f.image_bgr[0, : (i + 1) * 10].min() == 200 and f.image_bgr[0, (i + 1) * 10 :].max() == 0
+    assert f.timestamp_ns - first.timestamp_ns == round(i * 1e9 / FPS)   # on the file's time
+
+
+def test_a_video_read_late_in_real_time_skips_in_step_with_its_frames(tmp_path):
+    """A skipped video frame is grabbed, not decoded into an image: the frame delivered
+    after the skips is the one its index and time name."""
+    v = _video(tmp_path / "v.avi")
+    src = _realtime("video", v, realtime=True)
+    first = src.read(1.0)
+    time.sleep(5.5 / FPS)
+    f = src.read(1.0)
+    g = src.read(1.0)
+    src.close()
+    i = f.meta["index"]
+    assert 4 <= i <= 6 and src.late_skipped == i - 1 and g.meta["index"] == i + 1
+    for fr in (f, g):   # _video writes frame k at grey level 20 * (k % 10)
+        assert abs(int(np.median(fr.image_bgr)) - 20 * (fr.meta["index"] % 10)) <= 6
+    assert f.timestamp_ns - first.timestamp_ns == pytest.approx(i * 1e9 / FPS, abs=2e6)
+
+
+def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, monkeypatch):
+    """Skipping only helps while a skip costs less than a frame period. Where it does not,
+    a run of skips never ends and nothing would come; the source stops skipping instead and
+    plays every frame for SKIP_BACKOFF_NS, then tries again."""
+    from mocapd.drivers.cameras import files
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i in range(60):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), np.full((8, 8, 3), i, np.uint8))
+    orig = files.ImageFolderCamera._next_image
+
+    def slow(self):  # every step, skipped or not, takes two frame periods
+        time.sleep(2.0 / 100)
+        return orig(self)
+
+    monkeypatch.setattr(files.ImageFolderCamera, "_next_image", slow)
+    monkeypatch.setattr(files, "SKIP_BACKOFF_NS", 200_000_000)  # 20 frames at 100 fps
+    src = _realtime("images", folder, fps=100.0, realtime=True)
+    got = [src.read(1.0).meta["index"] for _ in range(25)]
+    src.close()
+    assert len(got) == 25 and got == sorted(got)
+    # one failed skip per back-off: a skip, a frame, then 20 frames in a row, then again
+    assert 1 <= src.late_skipped <= 3
+    assert got[-1] - got[0] == 24 + src.late_skipped
+
+
 def test_sources_open_together_share_a_timeline_without_sync(tmp_path):
     v = _video(tmp_path / "v.avi")
     a = open_camera(CameraConfig(name="a", kind="video", path=str(v), realtime=True)).open()
@@ -237,7 +311,15 @@ def test_sources_open_together_share_a_timeline_without_sync(tmp_path):
     time.sleep(0.2)                                   # b starts 0.2 s (8 frames) later
     b = open_camera(CameraConfig(name="b", kind="video", path=str(v), realtime=True)).open()
     fb = [b.read(1.0) for _ in range(3)]
-    assert [f.timestamp_ns for f in fa] == [f.timestamp_ns for f in fb]   # same instant, same time
+    # same instant, same time: b's first frame is a's; then b drops the frames already past,
+    # as a camera read late does, and plays on a's time
+    assert fb[0].timestamp_ns == fa[0].timestamp_ns and fb[0].meta["index"] == 0
+    idx = [f.meta["index"] for f in fb]
+    assert idx[1] >= 6 and idx[2] == idx[1] + 1 and b.late_skipped == idx[1] - 1
+    period = round(1e9 / FPS)
+    for f in fb:
+        assert abs(f.timestamp_ns - (fa[0].timestamp_ns + f.meta["index"] * period)) < 2_000_000
+    assert abs(fb[2].timestamp_ns - time.monotonic_ns()) < 0.1e9
     a.close()
     b.close()
     c = open_camera(CameraConfig(name="c", kind="video", path=str(v), realtime=True)).open()

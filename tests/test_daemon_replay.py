@@ -617,6 +617,42 @@ def test_a_realtime_replay_that_falls_behind_says_so(tmp_path, monkeypatch):
     assert "start-up" in dict(summary_rows(run))["throughput"]
 
 
+def test_a_realtime_replay_that_decodes_slower_than_its_rate_keeps_its_timing(tmp_path, monkeypatch):
+    """A decoder at half the recorded rate whose skips are cheap: the replay drops the
+    frames past their time at the source (counted as late drops) and keeps to the recorded
+    timing, its lag bounded, where it had fallen ever further behind."""
+    import time as _time
+
+    import cv2
+
+    from mocapd.daemon.config import validate_dict
+    from mocapd.daemon.replay import summary_rows
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i in range(60):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), np.full((24, 32, 3), i * 4, np.uint8))
+    imread = cv2.imread
+
+    def slow(p, *a):  # decoding takes two frame periods; a skipped image is not decoded
+        _time.sleep(0.02)
+        return imread(p, *a)
+
+    monkeypatch.setattr(cv2, "imread", slow)
+    cfg = validate_dict({"cameras": [{"name": "imgs", "kind": "images", "path": str(folder), "fps": 100,
+                                      "realtime": True}],
+                         "recording": {"enabled": False}, "outputs": []}, "<test>")  # fmt: skip
+    run, err = _in_thread(lambda: run_replay(cfg, fast=False, components=_real_video_components(FakeRig())), 60)
+    assert err is None and 10 <= run.frames <= 45
+    late = run.stats["drops"]["late:imgs"]
+    assert late >= 60 - run.frames - 5      # the frames not delivered were skipped as late
+    speed = run.extra["recorded_span_s"] / run.extra["result_span_s"]
+    assert 0.8 < speed < 1.25
+    assert "behind" not in dict(summary_rows(run))["playback"]
+    assert f"late:imgs {late}" in dict(summary_rows(run))["drops"]
+    assert run.summary["e2e"]["p99"] < 100.0
+
+
 def test_the_keypoint_filter_restarts_when_the_person_is_reacquired(tmp_path):
     """The fitter and the pose filter restarted on reacquisition, the keypoint filter (the
     default target) did not: the first frames back were pulled towards where the person

@@ -194,6 +194,27 @@ class VideoReader:
             if self.index == 0:
                 raise DeviceIOError(f"video {self.path}: no decodable frame") from e
             return None
+        return self._stamp(pos_ms) + (img,)
+
+    def next_pts(self) -> int:
+        """The next frame's expected time (one frame period on; its own is known once read)."""
+        if self._last_pts < 0:
+            return int(round(self.index * 1e9 / self.fps))
+        return self._last_pts + int(round(1e9 / self.fps))
+
+    def skip(self) -> tuple[int, int] | None:
+        """Step over the next frame without converting it: ``(index, pts_ns)``, or None at
+        the end (grab() still decodes a compressed stream, but leaves out the colour
+        conversion and copy, about half of a 1080p read)."""
+        if self.capture is None:
+            raise DeviceIOError(f"video {self.path}: closed")
+        if not self.capture.grab():
+            return None
+        ts = self.capture.get(cv2.CAP_PROP_POS_MSEC)
+        return self._stamp(float(ts) if ts and ts > 0 else None)
+
+    def _stamp(self, pos_ms: float | None) -> tuple[int, int]:
+        """(index, pts_ns) of the frame just read: the container's time while it moves forward."""
         i = self.index
         self.index += 1
         pts = int(round(i * 1e9 / self.fps))
@@ -204,7 +225,7 @@ class VideoReader:
         if i:
             pts = max(pts, self._last_pts + 1)
         self._last_pts = pts
-        return i, pts, img
+        return i, pts
 
     def __iter__(self) -> Iterator[tuple[int, int, np.ndarray]]:
         try:

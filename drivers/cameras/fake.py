@@ -59,8 +59,10 @@ class FakeCamera(_TimelineSource):
     def _next_image(self):
         i = self._index
         self._index += 1
-        img = pattern_image(self.cfg.width, self.cfg.height, i, self.cfg.seed)
-        return img, int(round(i * 1e9 / self.cfg.fps)), {"index": i}
+        pts = int(round(i * 1e9 / self.cfg.fps))
+        if self._late(pts):
+            return None, pts, {"index": i}
+        return pattern_image(self.cfg.width, self.cfg.height, i, self.cfg.seed), pts, {"index": i}
 
     def _close_internal(self) -> None:
         pass

@@ -5,9 +5,11 @@ first frame (shared by all file-like sources open at the same time, see
 :class:`Timeline`), ``pts`` the frame's time in the file (a video's own frame times
 when the container gives them, else index / fps). With
 ``realtime = true`` a frame is delivered when its time comes (the recorded
-timing); with ``realtime = false`` as fast as the reader asks, still stamped
-on the same timeline, so several files of one take stay in step for the
-frame grouper. ``loop = true`` starts again at the end and keeps the timeline
+timing), and a source that has fallen more than a frame period behind that timing skips
+the frames already past, undecoded, as a camera that is not read in time drops them
+(``late_skipped``; see :meth:`_TimelineSource._late`); with ``realtime = false`` every frame, as
+fast as the reader asks, still stamped on the same timeline, so several files of one take
+stay in step for the frame grouper. ``loop = true`` starts again at the end and keeps the timeline
 running; the sources of one timeline (one rig: ``sync_timelines``, or open together) wrap
 together, every loop the length of the longest of them (``span_ns``, then the measured
 one), so a camera one frame short of the others stays in step instead of running a frame
@@ -37,6 +39,10 @@ from mocapd.drivers.cameras.base import CameraSource, EndOfStream, RawFrame
 IMAGE_SUFFIXES = cv2_capture.IMAGE_SUFFIXES
 
 log = logging.getLogger("mocapd.cameras")
+
+#: after a skip that did not gain on the schedule, the file time a realtime source plays
+#: every frame before it tries skipping again
+SKIP_BACKOFF_NS = 1_000_000_000
 
 
 class Timeline:
@@ -120,6 +126,10 @@ class _TimelineSource(CameraSource):
         self._last_pts_ns = 0
         self._pending: RawFrame | None = None
         self.loops = 0
+        #: frames skipped undecoded in realtime play, being past their time (see the module)
+        self.late_skipped = 0
+        self._late_lag: int | None = None  # how late the frame skipped last was (this run)
+        self._skip_after = 0  # no skips before this timeline pts (a skip did not gain)
 
     def join_timeline(self, timeline: Timeline) -> None:
         """Put this source on ``timeline`` (instead of :data:`SHARED`); call after opening and
@@ -150,23 +160,54 @@ class _TimelineSource(CameraSource):
     def _waiting_on_schedule(self) -> bool:
         return self._pending is not None and bool(self.cfg.realtime)
 
+    def _late(self, pts_ns: int) -> bool:
+        """Whether the frame at file time ``pts_ns`` (this pass's, before the loop offset) is
+        skipped undecoded (subclasses ask before they decode): in realtime play, when it was
+        due more than a frame period ago (the next one is due already), so the source catches
+        up with its timing as a camera does, by dropping. A run of skips goes on while each
+        one gains on the schedule; a skip that did not (skipping costs a frame period or more
+        here) ends it, and the source plays every frame for :data:`SKIP_BACKOFF_NS` before it
+        tries again, so one that cannot even skip at its rate still delivers. The first frame
+        sets the timeline's epoch and is never late."""
+        if not self.cfg.realtime or self._timeline is None:
+            return False
+        pts = pts_ns + self._loop_offset_ns
+        lag = time.monotonic_ns() - (self._t0 + pts)
+        prev, self._late_lag = self._late_lag, None
+        if lag <= self._frame_period_ns() or pts < self._skip_after:
+            return False
+        if prev is not None and lag >= prev:
+            self._skip_after = pts + SKIP_BACKOFF_NS
+            return False
+        self._late_lag = lag
+        return True
+
+    def _next_wrapped(self) -> tuple[np.ndarray | None, int, dict]:
+        """The next image (None: skipped, :meth:`_late`) with its timeline pts; at the end a
+        looping source wraps with its rig."""
+        try:
+            img, pts, meta = self._next_image()
+        except EndOfStream:
+            if not self.cfg.loop:
+                raise
+            # the rig's loop: the looping sources of one timeline wrap together
+            end = self._last_pts_ns + self._frame_period_ns()
+            tl = self._timeline
+            self._loop_offset_ns = end if tl is None else tl.wrap(self, self._loop_offset_ns, end,
+                                                                  self.loops == 0)  # fmt: skip
+            self.loops += 1
+            self._rewind()
+            img, pts, meta = self._next_image()
+        pts += self._loop_offset_ns
+        self._last_pts_ns = pts
+        return img, pts, meta
+
     def _read_internal(self, timeout: float) -> RawFrame | None:
         if self._pending is None:
-            try:
-                img, pts, meta = self._next_image()
-            except EndOfStream:
-                if not self.cfg.loop:
-                    raise
-                # the rig's loop: the looping sources of one timeline wrap together
-                end = self._last_pts_ns + self._frame_period_ns()
-                tl = self._timeline
-                self._loop_offset_ns = end if tl is None else tl.wrap(self, self._loop_offset_ns, end,
-                                                                      self.loops == 0)  # fmt: skip
-                self.loops += 1
-                self._rewind()
-                img, pts, meta = self._next_image()
-            pts += self._loop_offset_ns
-            self._last_pts_ns = pts
+            img, pts, meta = self._next_wrapped()
+            while img is None:  # past its time: a camera would have dropped it
+                self.late_skipped += 1
+                img, pts, meta = self._next_wrapped()
             if self._timeline is None:
                 self._timeline = SHARED
                 self._t0 = SHARED.join(self, pts)
@@ -228,10 +269,13 @@ class VideoFileCamera(_TimelineSource):
             raise DeviceIOError(f"camera {self.name}: not open")
         r, self._first = self._first, None
         if r is None:
+            late = self._late(self._reader.next_pts())
             try:
-                r = self._reader.read()
+                r = self._reader.skip() if late else self._reader.read()
             except DeviceIOError as e:
                 raise DeviceIOError(f"camera {self.name}: {e}") from e
+            if late and r is not None:
+                return None, r[1], {"index": r[0]}
         if r is None:
             self._check_complete()
             raise EndOfStream()
@@ -288,9 +332,12 @@ class ImageFolderCamera(_TimelineSource):
             i = self._index
             p = self.files[i]
             self._index += 1
+            pts = int(round(i * 1e9 / self.cfg.fps))
+            if self._late(pts):
+                return None, pts, {"index": i, "file": p.name}
             img = cv2.imread(str(p), cv2.IMREAD_COLOR)
             if img is not None:
-                return img, int(round(i * 1e9 / self.cfg.fps)), {"index": i, "file": p.name}
+                return img, pts, {"index": i, "file": p.name}
             # one bad image costs its own slot on the timeline, not the rest of the folder
             if not self.loops:
                 self.skipped += 1

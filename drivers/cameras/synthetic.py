@@ -185,6 +185,8 @@ class SyntheticCamera(_TimelineSource):
         i = self._index
         self._index += 1
         pts = int(round(i * 1e9 / self.cfg.fps))
+        if self._late(pts):
+            return None, pts, {"index": i}
         img, depth, gt = self.render(pts / 1e9)
         self._pending_depth = depth if self.cfg.depth else None
         return img, pts, {"index": i, "gt": gt}
