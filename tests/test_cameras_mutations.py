@@ -787,9 +787,11 @@ def _image_take(path, topics, start_ns: int):
         w.finish()
 
 
-def _take_with_depth(path, n, depth_shape=(32, 32), bad_depth=()):
+def _take_with_depth(path, n, depth_shape=(32, 32), bad_depth=(), depth_time=None):
     """/A/image 32x32 JPEG and /A/depth 16-bit PNG (mm) at the same times, written by the mcap
-    library as the recorder lays them out (each depth message right after its image)."""
+    library as the recorder lays them out (each depth message right after its image). The depth
+    messages of ``bad_depth`` carry data that is not a PNG or, with ``depth_time``, these time
+    fields in place of their ``timestamp`` (their PNG stays whole)."""
     with _image_take(path, ("/A/image", "/A/depth"), 0) as (w, ch):
         img_ch, dep_ch = ch["/A/image"], ch["/A/depth"]
         for i in range(n):
@@ -798,7 +800,10 @@ def _take_with_depth(path, n, depth_shape=(32, 32), bad_depth=()):
                           data=json.dumps(_jpeg_payload(np.full((32, 32, 3), 20 * i, np.uint8), t, i)).encode())
             mm = np.full(depth_shape, 1000 + 100 * i, np.uint16)
             p = _jpeg_payload(mm, t, i, fmt="png")
-            if i in bad_depth:
+            if i in bad_depth and depth_time is not None:
+                del p["timestamp"]
+                p.update(depth_time)
+            elif i in bad_depth:
                 p["data"] = base64.b64encode(b"not a png").decode()
             w.add_message(dep_ch, log_time=t, publish_time=t, data=json.dumps(p).encode())
 
@@ -875,6 +880,51 @@ def test_a_depth_map_of_another_size_than_its_frame_is_named_and_counted(tmp_pat
     assert all(f.depth_m is None for f in got)
     named = camera_warnings(caplog, "/A/depth message")
     assert len(named) == 3 and all("a 24x16 depth image for a 32x32 frame" in r.getMessage() for r in named)
+
+
+@pytest.mark.parametrize("stamp", [{"timestamp_ns": "soon"}, {"timestamp_ns": 2**70}, {"timestamp": {"sec": 0}}],
+                         ids=["not a number", "outside int64", "no nsec"])
+def test_a_depth_message_whose_time_does_not_read_is_named_and_counted(tmp_path, caplog, stamp):
+    """A depth message whose time does not read did not pair with its frame, and was then passed
+    over as a message of another topic: dropped unnamed and uncounted (read_recording names it
+    in bad_messages). Now it is named once, as a depth image that does not decode is, and counted
+    in ``skipped_depth``, also when the take loops; its frame plays, without depth."""
+    from mocapd.drivers.recording import read_recording
+
+    path = tmp_path / "d.mcap"
+    _take_with_depth(path, 3, bad_depth={1}, depth_time=stamp)
+    caplog.set_level(logging.WARNING, logger="mocapd.cameras")
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as cam:
+        got = [cam.read(1.0) for _ in range(3)]
+        assert cam.read(0.1) is None and cam.skipped == 0 and cam.skipped_depth == 1
+    assert [f.meta["recorded_seq"] for f in got] == [0, 1, 2]
+    assert [f.depth_m is None for f in got] == [False, True, False]
+    named = camera_warnings(caplog, "/A/depth message")
+    assert len(named) == 1 and "/A/depth message at 0.033 s (seq 1) does not decode" in named[0].getMessage()
+    caplog.clear()
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False, loop=True)) as cam:
+        got = [cam.read(1.0) for _ in range(9)]  # three passes
+        assert cam.skipped_depth == 1 and [f.depth_m is None for f in got] == [False, True, False] * 3
+    assert len(camera_warnings(caplog, "/A/depth message")) == 1
+    r = read_recording(path)  # the same message, named the same way there
+    assert len(r.report.bad_messages) == 1 and r.report.bad_messages[0].startswith("/A/depth at 0.033 s: ")
+    assert [f.depth_m is None for f in r.frames["A"]] == [False, True, False]
+
+
+def test_a_depth_message_without_a_time_pairs_with_its_frame_by_its_log_time(tmp_path):
+    """A depth message with no time in its payload: read_recording takes its log time (as for a
+    frame) and puts it on its frame; replay took 0, so that frame played without it, unnamed.
+    Now replay pairs it by its log time too."""
+    from mocapd.drivers.recording import read_recording
+
+    path = tmp_path / "d.mcap"
+    _take_with_depth(path, 3, bad_depth={1}, depth_time={})
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)) as cam:
+        got = [cam.read(1.0) for _ in range(3)]
+        assert cam.read(0.1) is None and cam.skipped == 0 and cam.skipped_depth == 0
+    assert got[1].depth_m is not None and np.allclose(got[1].depth_m, 1.1)
+    r = read_recording(path)
+    assert not r.report.bad_messages and np.allclose(r.frames["A"][1].depth_m, 1.1)
 
 
 @pytest.mark.parametrize("stamp", ['"timestamp_ns": Infinity', '"timestamp": {"sec": 1e400, "nsec": 0}',

@@ -16,8 +16,10 @@ recording plays up to its last whole chunk, logs what was lost once and says so 
 ``incomplete``. A message that does not decode (an image that is not one, a payload that
 is not JSON, a time that is no int64 nanosecond count) is skipped with a warning naming the
 file, camera, seq and time, and counted in ``skipped``: the rest of the take plays. A depth
-image that does not decode (a colour PNG too: no depth per pixel), or of another size than its
-frame, is named the same way and counted in ``skipped_depth``; its frame plays without depth.
+image that does not decode (a colour PNG too: no depth per pixel), of another size than its
+frame, or whose time does not read, is named the same way and counted in ``skipped_depth``;
+its frame plays without depth. A depth message without a time pairs with its frame by its
+log time, as :func:`read_recording` pairs it.
 """
 
 from __future__ import annotations
@@ -125,6 +127,9 @@ class McapCamera(_TimelineSource):
                     if self._given_model is None and not self._from_rig_file:
                         self._device_model = decode_camera_info(self.name, m.payload)
                     continue
+                if m.topic == self._depth_topic:  # one no frame took: named when its time does not read
+                    payload_ns(m.payload, m.log_time_ns)
+                    continue
                 if m.topic != self.topic:
                     continue
                 img = decode_image(m.payload)
@@ -220,8 +225,9 @@ class McapCamera(_TimelineSource):
 
 
 def _ns_or_none(m) -> int | None:
-    """A message's payload time, None where the payload has none that reads."""
+    """A message's capture time (its payload's, else its log time, as read_recording takes
+    it), None where the payload's does not read."""
     try:
-        return payload_ns(m.payload, 0)
+        return payload_ns(m.payload, m.log_time_ns)
     except _UNDECODABLE:
         return None
