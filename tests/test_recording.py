@@ -653,26 +653,49 @@ def test_read_recording_skips_and_names_a_message_that_does_not_decode(tmp_path,
     assert not rec.poses  # (a pose that does not decode leaves no empty list behind)
 
 
-def test_read_recording_names_a_depth_image_of_another_size_than_its_frame(tmp_path, frames):
-    """A depth map of 48x36 recorded with a 96x72 frame has no depth per pixel of it: the frame
-    is read without depth, as before, when the depth was dropped unnamed; now it is named in
-    report.bad_messages (at its frame's time), as replay names it."""
+def _take_with_foreign_depth(path, frames, payload: dict):
+    """Calibration and the five frames of camera a, frame 2's depth in a ``/a/depth`` message
+    of ``payload`` (a foreign writer's) at that frame's log time."""
     import dataclasses
 
-    path = tmp_path / "d.mcap"
     with McapRecorder(path) as rec:
         rec.write_calibration({"a": frames[0].camera_model}, frames[0].timestamp_ns)
         for i, f in enumerate(frames):
             rec.write_frame(dataclasses.replace(f, depth_m=None) if i == 2 else f)
-        mm = np.full((36, 48), 1500, np.uint16)  # (a foreign writer: a Frame refuses it)
-        data = json.dumps({"timestamp_ns": frames[2].timestamp_ns, "format": "png", "data": _b64(_png(mm))})
         with rec._lock:
-            rec._add_locked("/a/depth", "foxglove.CompressedImage", data.encode(), frames[2].timestamp_ns)
+            rec._add_locked("/a/depth", "foxglove.CompressedImage", json.dumps(payload).encode(),
+                            frames[2].timestamp_ns)
+    return path
+
+
+def test_read_recording_names_a_depth_image_of_another_size_than_its_frame(tmp_path, frames):
+    """A depth map of 48x36 recorded with a 96x72 frame has no depth per pixel of it: the frame
+    is read without depth, as before, when the depth was dropped unnamed; now it is named in
+    report.bad_messages (at its frame's time), as replay names it."""
+    mm = np.full((36, 48), 1500, np.uint16)  # (a foreign writer: a Frame refuses it)
+    path = _take_with_foreign_depth(tmp_path / "d.mcap", frames,
+                                    {"timestamp_ns": frames[2].timestamp_ns, "format": "png", "data": _b64(_png(mm))})
     rec = read_recording(path)
     assert [f.depth_m is None for f in rec.frames["a"]] == [False, False, True, False, False]
     assert len(rec.report.bad_messages) == 1
     assert rec.report.bad_messages[0] == (f"/a/depth at {frames[2].timestamp_ns * 1e-9:.3f} s (its frame's time): "
                                           "a 48x36 depth image for a 96x72 frame")
+
+
+@pytest.mark.parametrize(("stamp", "why"), [
+    ({"timestamp_ns": "soon"}, "ValueError: invalid literal for int() with base 10: 'soon'"),
+    ({"timestamp_ns": 2**70}, "ValueError: time 1180591620717411303424 ns is out of range (0 to 2^63 - 1 ns)"),
+    ({"timestamp": {"sec": 0}}, "no 'nsec' field"),
+], ids=["not a number", "outside int64", "no nsec"])
+def test_read_recording_names_a_depth_message_whose_time_does_not_read(tmp_path, frames, stamp, why):
+    """A depth message whose time does not read cannot be paired with its frame: it is named in
+    report.bad_messages (topic, log time, why), as replay names it and counts it in
+    skipped_depth; the frame it belonged to is read, without depth."""
+    mm = np.full((72, 96), 1500, np.uint16)  # (the frame's size: only the time is wrong)
+    path = _take_with_foreign_depth(tmp_path / "d.mcap", frames, {**stamp, "format": "png", "data": _b64(_png(mm))})
+    rec = read_recording(path)
+    assert [f.depth_m is None for f in rec.frames["a"]] == [False, False, True, False, False]
+    assert rec.report.bad_messages == [f"/a/depth at {frames[2].timestamp_ns * 1e-9:.3f} s: {why}"]
 
 
 @pytest.mark.parametrize("stamp", ["1180591620717411303424", "-1", "NaN", "Infinity"])
