@@ -29,6 +29,7 @@ def load_config(path):
 
 
 CAMERA = '[[cameras]]\nname = "cam0"\nkind = "fake"\n'
+SYNTHETIC = '[[cameras]]\nname = "cam0"\nkind = "synthetic"\n'
 
 
 def write(tmp_path: Path, text: str, name: str = "c.toml") -> Path:
@@ -43,6 +44,16 @@ def problems(path: Path) -> list[tuple[int | None, str, str]]:
         load_config(path)
     assert all(f == str(path) for f, *_ in e.value.problems)
     return [(line, key, msg) for _f, line, key, msg in e.value.problems]
+
+
+def one_key(section: str, key: str, value: str, camera: str = CAMERA) -> tuple[str, tuple[int, str]]:
+    """A config that sets ``key = value`` in ``section`` (for "cameras", in ``camera``; else
+    beside CAMERA), and where a problem with it is named: (its line, the dotted key)."""
+    if section == "cameras":
+        text, dotted = f"{camera}{key} = {value}\n", f"cameras[0].{key}"
+    else:
+        text, dotted = f"{CAMERA}[{section}]\n{key} = {value}\n", f"{section}.{key}"
+    return text, (text.count("\n"), dotted)
 
 
 def check_config(capsys, path: Path) -> tuple[int, str]:
@@ -91,12 +102,8 @@ def test_every_config_model_refuses_nan_and_inf():
     ("fitting", "lr", "inf"),
 ])
 def test_nan_and_inf_are_refused(tmp_path, section, key, value):
-    if section == "cameras":
-        text = f"{CAMERA}{key} = {value}\n"
-        want = (4, f"cameras[0].{key}")
-    else:
-        text = f"{CAMERA}[{section}]\n{key} = {value}\n"
-        want = (5, f"{section}.{key}")
+    text, want = one_key(section, key, value)
+    assert want[0] == (4 if section == "cameras" else 5)
     ((line, k, msg),) = problems(write(tmp_path, text))
     assert (line, k) == want and "finite" in msg
 
@@ -632,14 +639,8 @@ def test_a_model_path_that_names_a_folder_is_refused_naming_the_key(tmp_path, ca
 def test_a_file_name_too_long_for_the_system_is_refused_naming_the_key(tmp_path, capsys, section, key):
     """Path.is_file() returns False only for a file that is not there; ENAMETOOLONG (and
     EACCES) raised OSError out of check-config and run."""
-    long = "y" * 300 + ".npz"
-    if section == "cameras":
-        text = f'[[cameras]]\nname = "cam0"\nkind = "synthetic"\npath = "{long}"\n'
-    else:
-        text = CAMERA + f'[{section}]\n{key} = "{long}"\n'
-    p = write(tmp_path, text)
-    rc, out = check_config(capsys, p)
-    dotted = "cameras[0].path" if section == "cameras" else f"{section}.{key}"
+    text, (_line, dotted) = one_key(section, key, f'"{"y" * 300}.npz"', camera=SYNTHETIC)
+    rc, out = check_config(capsys, write(tmp_path, text))
     assert rc == 1 and f": {dotted}: " in out and "File name too long" in out, out
 
 
@@ -695,12 +696,8 @@ def test_a_hardware_command_rate_below_one_hz_is_refused(tmp_path):
 ])
 def test_finite_values_that_overflowed_at_run_time_are_refused(tmp_path, section, key, value, crash):
     """check-config said ok to these; mocapd run then failed as ``crash`` says."""
-    if section == "cameras":
-        text = f'[[cameras]]\nname = "cam0"\nkind = "synthetic"\npath = "toy"\n{key} = {value}\n'
-        want = (5, f"cameras[0].{key}")
-    else:
-        text = f"{CAMERA}[{section}]\n{key} = {value}\n"
-        want = (5, f"{section}.{key}")
+    text, want = one_key(section, key, value, camera=SYNTHETIC + 'path = "toy"\n')
+    assert want[0] == 5
     assert [(line, k) for line, k, _ in problems(write(tmp_path, text))] == [want]
 
 
