@@ -18,6 +18,7 @@ import datetime
 import json
 import logging
 import sys
+import time
 import types
 
 import cv2
@@ -816,6 +817,30 @@ def test_replayed_frames_carry_their_recorded_depth_in_metres(tmp_path):
         assert cam.read(0.1) is None
     for i, f in enumerate(got):
         assert f.depth_m is not None and np.allclose(f.depth_m, (1000 + 100 * i) / 1000), i
+
+
+def test_a_recording_read_late_in_real_time_skips_frames_undecoded_with_their_depth(tmp_path, monkeypatch):
+    """Played in real time and read late, a recording drops the frames past their time as a
+    file does (files._TimelineSource._late): their images are not decoded, their depth goes
+    with them, and the frame delivered next carries its own depth."""
+    from mocapd.drivers.cameras import mcap_replay
+
+    path = tmp_path / "d.mcap"
+    _take_with_depth(path, 10)
+    decoded = []
+    dec = mcap_replay.decode_image
+    monkeypatch.setattr(mcap_replay, "decode_image", lambda p: decoded.append(p["seq"]) or dec(p))
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=True)) as cam:
+        first = cam.read(1.0)
+        time.sleep(4.5 * 0.0333)                      # 4 more frames come due meanwhile
+        f = cam.read(1.0)
+        g = cam.read(1.0)
+    i = f.meta["recorded_seq"]
+    assert 3 <= i <= 5 and cam.late_skipped == i - 1 and g.meta["recorded_seq"] == i + 1
+    assert decoded == [0, i, i + 1] and cam.skipped == cam.skipped_depth == 0
+    for fr in (first, f, g):
+        k = fr.meta["recorded_seq"]
+        assert np.allclose(fr.depth_m, (1000 + 100 * k) / 1000), k
 
 
 def test_a_depth_message_that_does_not_decode_costs_the_depth_not_the_frame(tmp_path):

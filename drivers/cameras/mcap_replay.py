@@ -132,13 +132,21 @@ class McapCamera(_TimelineSource):
                     continue
                 if m.topic != self.topic:
                     continue
-                img = decode_image(m.payload)
                 t_rec = payload_ns(m.payload, m.log_time_ns)
+                # past its time in realtime play: skipped undecoded, with its depth
+                late = self._last_rec_ns is not None and self._late(t_rec - self._start_ns)
+                img = None if late else decode_image(m.payload)
             except _UNDECODABLE as e:
                 self._skip(m, e)
                 continue
-            depth = None
             nxt = self._peek
+            if late:
+                if nxt is not None and nxt.topic == self._depth_topic and _ns_or_none(nxt) == t_rec:
+                    self._next_msg()
+                self._last_rec_ns = t_rec
+                self._pending_depth = None
+                return None, t_rec - self._start_ns, {"recorded_ts_ns": t_rec}
+            depth = None
             if nxt is not None and nxt.topic == self._depth_topic and _ns_or_none(nxt) == t_rec:
                 self._next_msg()
                 try:  # a colour PNG (no depth per pixel) does not decode, as for read_recording
