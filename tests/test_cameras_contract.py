@@ -279,8 +279,8 @@ def test_a_video_read_late_in_real_time_skips_in_step_with_its_frames(tmp_path):
 
 def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, monkeypatch):
     """Skipping only helps while a skip costs less than a frame period. Where it does not,
-    a run of skips never ends and nothing would come; the source stops skipping instead and
-    plays every frame for SKIP_BACKOFF_NS, then tries again."""
+    a run of skips never ends and nothing would come; after LATE_PROBE skips that did not
+    gain, the source plays every frame for SKIP_BACKOFF_NS instead, then tries again."""
     from mocapd.drivers.cameras import files
 
     folder = tmp_path / "imgs"
@@ -299,9 +299,11 @@ def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, mon
     got = [src.read(1.0).meta["index"] for _ in range(25)]
     src.close()
     assert len(got) == 25 and got == sorted(got)
-    # one failed skip per back-off: a skip, a frame, then 20 frames in a row, then again
-    assert 1 <= src.late_skipped <= 3
     assert got[-1] - got[0] == 24 + src.late_skipped
+    # a probe of LATE_PROBE skips per back-off, then the 20 frames of the back-off in a row
+    assert src.late_skipped in (files.LATE_PROBE, 2 * files.LATE_PROBE)
+    steps = np.diff(got)
+    assert (steps == 1).sum() >= 20 and steps.max() == files.LATE_PROBE + 1
 
 
 def test_sources_open_together_share_a_timeline_without_sync(tmp_path):

@@ -40,8 +40,11 @@ IMAGE_SUFFIXES = cv2_capture.IMAGE_SUFFIXES
 
 log = logging.getLogger("mocapd.cameras")
 
-#: after a skip that did not gain on the schedule, the file time a realtime source plays
-#: every frame before it tries skipping again
+#: skips a realtime source tries in a row before it judges whether skipping gains on the
+#: schedule (a skip costs less than a frame period: one slow step alone does not decide)
+LATE_PROBE = 3
+#: after skips that did not gain, the file time a realtime source plays every frame before
+#: it tries skipping again
 SKIP_BACKOFF_NS = 1_000_000_000
 
 
@@ -128,7 +131,7 @@ class _TimelineSource(CameraSource):
         self.loops = 0
         #: frames skipped undecoded in realtime play, being past their time (see the module)
         self.late_skipped = 0
-        self._late_lag: int | None = None  # how late the frame skipped last was (this run)
+        self._late_run: list[int] | None = None  # this run of skips: [first one's lag, count]
         self._skip_after = 0  # no skips before this timeline pts (a skip did not gain)
 
     def join_timeline(self, timeline: Timeline) -> None:
@@ -164,22 +167,28 @@ class _TimelineSource(CameraSource):
         """Whether the frame at file time ``pts_ns`` (this pass's, before the loop offset) is
         skipped undecoded (subclasses ask before they decode): in realtime play, when it was
         due more than a frame period ago (the next one is due already), so the source catches
-        up with its timing as a camera does, by dropping. A run of skips goes on while each
-        one gains on the schedule; a skip that did not (skipping costs a frame period or more
-        here) ends it, and the source plays every frame for :data:`SKIP_BACKOFF_NS` before it
-        tries again, so one that cannot even skip at its rate still delivers. The first frame
-        sets the timeline's epoch and is never late."""
+        up with its timing as a camera does, by dropping. A run of skips goes on while it
+        gains on the schedule: once :data:`LATE_PROBE` skips have left the source no less
+        late than the run's first (a skip costs a frame period or more here), it plays every
+        frame for :data:`SKIP_BACKOFF_NS` before it tries again, so a source that cannot even
+        skip at its rate still delivers. The first frame sets the timeline's epoch and is
+        never late."""
         if not self.cfg.realtime or self._timeline is None:
             return False
         pts = pts_ns + self._loop_offset_ns
         lag = time.monotonic_ns() - (self._t0 + pts)
-        prev, self._late_lag = self._late_lag, None
+        run = self._late_run
         if lag <= self._frame_period_ns() or pts < self._skip_after:
+            self._late_run = None
             return False
-        if prev is not None and lag >= prev:
+        if run is None:
+            self._late_run = [lag, 1]
+        elif run[1] >= LATE_PROBE and lag >= run[0]:
+            self._late_run = None
             self._skip_after = pts + SKIP_BACKOFF_NS
             return False
-        self._late_lag = lag
+        else:
+            run[1] += 1
         return True
 
     def _next_wrapped(self) -> tuple[np.ndarray | None, int, dict]:
