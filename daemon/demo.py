@@ -171,10 +171,13 @@ def draw_keypoints(img: np.ndarray, uv: np.ndarray, conf: np.ndarray, thr: float
         cv2.circle(img, tuple(np.round(p[i]).astype(int)), 3, (0, 0, 255), -1, cv2.LINE_AA)
 
 
-def render_overlay(video: Path, run, view: str, camera_model, body, out_video: Path | None,
+def render_overlay(video: Path, run, view: str, body, out_video: Path | None,
                    out_sheet: Path | None, scale: float = 0.5, sheet_n: int = 12) -> dict:
     """Keypoints, skeleton and the projected body mesh of each result over the
-    frames of ``view``; results are matched to frames by their file time."""
+    frames of ``view``; results are matched to frames by their file time. The mesh
+    is projected through ``view``'s calibration as the replay used it
+    (``run.calibration``: adapted to the size of its frames), none where it had none."""
+    camera_model = run.calibration.get(view)
     by_index: dict[int, object] = {}
     cap = cv2.VideoCapture(str(video))
     fps = cap.get(cv2.CAP_PROP_FPS) or 60.0
@@ -295,8 +298,7 @@ def main(args) -> int:
     rows = summary_rows(run)
     if not args.no_video:
         body = load_body_model(cfg.fitting.body)
-        info = render_overlay(used[0], run, names[0], calib[names[0]], body, out / "overlay.mp4",
-                              out / "contact_sheet.png")
+        info = render_overlay(used[0], run, names[0], body, out / "overlay.mp4", out / "contact_sheet.png")
         rows.append(("overlay", f"{info['frames']} frames, {info['with_mesh']} with mesh, "
                                 f"{info['with_keypoints']} with keypoints"))
     print("\nmocapd demo summary")

@@ -2,15 +2,21 @@
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
-from mocapd.daemon import demo
+sys.path.insert(0, str(Path(__file__).parent))
+from camera_fakes import write_video  # noqa: E402
+from daemon_fakes import BASE_UV, FakeDetector, FakeRig, FakeSink, make_components  # noqa: E402
+
+from mocapd.daemon import demo  # noqa: E402
 
 
 def test_missing_parts_are_named_not_faked(monkeypatch, capsys):
@@ -50,8 +56,8 @@ def test_overlay_draws_keypoints_and_mesh(tmp_path):
     uv = cam.project_cam(kps)
     kp = Keypoints2p5D("c", 0, uv, np.zeros(26), np.ones(26))
     results = [FrameResult(i, int(i * 1e9 / 30), {"c": kp}, None, pose, "tracking", {}, 1.0) for i in range(6)]
-    run = ReplayRun(results, ["c"], 1.0, {}, {})
-    info = demo.render_overlay(vid, run, "c", cam, body, tmp_path / "o.mp4", tmp_path / "s.png", scale=1.0)
+    run = ReplayRun(results, ["c"], 1.0, {}, {}, calibration={"c": cam})
+    info = demo.render_overlay(vid, run, "c", body, tmp_path / "o.mp4", tmp_path / "s.png", scale=1.0)
     assert info == {"frames": 6, "with_keypoints": 6, "with_mesh": 6}
     cap = cv2.VideoCapture(str(tmp_path / "o.mp4"))
     ok, img = cap.read()
@@ -63,9 +69,73 @@ def test_overlay_draws_keypoints_and_mesh(tmp_path):
     # a pose lifted in another camera's own frame is not drawn on this view (it was, as if in this
     # camera's frame: a body in the wrong place); its keypoints still are
     other = dataclasses.replace(pose, frame="camera:d")
-    run = ReplayRun([dataclasses.replace(r, pose=other) for r in results], ["c", "d"], 1.0, {}, {})
-    info = demo.render_overlay(vid, run, "c", cam, body, tmp_path / "o2.mp4", None, scale=1.0)
+    run = ReplayRun([dataclasses.replace(r, pose=other) for r in results], ["c", "d"], 1.0, {}, {},
+                    calibration={"c": cam})
+    info = demo.render_overlay(vid, run, "c", body, tmp_path / "o2.mp4", None, scale=1.0)
     assert info == {"frames": 6, "with_keypoints": 6, "with_mesh": 0}
+
+
+def test_demo_draws_a_downscaled_video_through_the_calibration_at_its_size(tmp_path, monkeypatch, toy):
+    """`mocapd demo` on a 640x480 copy of a view calibrated at 1280x960 (pipeline fakes behind
+    the real video source): the overlay's mesh lies where the calibration adapted to the
+    video's size projects the body, as the pipeline used it. It was drawn through the
+    calibration as loaded: twice as large, twice as far from the top-left corner."""
+    from mocapd.calibration import formats
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.daemon import replay
+    from mocapd.drivers.cameras import open_camera
+    from mocapd.fitting import body_model
+
+    class Gathered(FakeDetector):  # the fakes' keypoints close together at (0.4 w, 0.45 h)
+        def process(self, frame):
+            kp = super().process(frame)
+            h, w = frame.image_bgr.shape[:2]
+            return dataclasses.replace(kp, uv_px=(kp.uv_px - BASE_UV.mean(0)) * 0.2 + (0.4 * w, 0.45 * h))
+
+    calib = CameraModel.from_fov("cam01", (1280, 960), 90.0)
+    half = calib.scaled(0.5)  # the properly scaled intrinsics
+    vid = write_video(tmp_path / "cam01.avi", [np.full((480, 640, 3), 30, np.uint8)] * 6, 30)
+    real_replay, runs = replay.run_replay, []
+
+    def faked_replay(cfg, **kw):
+        comp = make_components(FakeRig(), [FakeSink(queue_len=100)])
+        comp.open_camera, comp.make_detector = open_camera, Gathered
+        kw.pop("out_recording")  # the fakes have no recorder
+        runs.append(real_replay(cfg, components=comp, **kw))
+        return runs[-1]
+
+    monkeypatch.setattr(replay, "run_replay", faked_replay)
+    monkeypatch.setattr(demo, "missing_parts", lambda *a: [])
+    monkeypatch.setattr(demo, "_fetch", lambda: (tmp_path, [vid]))
+    monkeypatch.setattr(formats, "import_qca", lambda path: {"cam01": calib})
+    monkeypatch.setattr(body_model, "load_body_model", lambda name: toy)
+    args = argparse.Namespace(multiview=False, views=None, config=None, out=str(tmp_path / "out"), realtime=False,
+                              max_frames=None, no_preview=True, no_video=False)
+    assert demo.main(args) == 0
+    (run,) = runs
+    assert run.calibration["cam01"].size_wh == (640, 480)  # as the pipeline used it
+    np.testing.assert_allclose(run.calibration["cam01"].K, half.K)
+    cap = cv2.VideoCapture(str(tmp_path / "out" / "overlay.mp4"))
+    for r in run.results:
+        ok, img = cap.read()
+        assert ok and img.shape[:2] == (240, 320)  # drawn at half the video's size
+        p = r.pose
+        assert p.frame == "camera:cam01"
+        xc = toy.vertices(p.pose_aa.reshape(1, 72), p.betas, p.trans_m[None], p.scale)[0]
+        want = np.full_like(img, 30)
+        demo.draw_mesh(want, xc, half.project_cam(xc) * 0.5, np.asarray(toy.faces))
+        demo.draw_keypoints(want, r.keypoints["cam01"].uv_px, r.keypoints["cam01"].conf, scale=0.5)
+        drawn, want = (np.abs(a.astype(int) - 30).sum(axis=2) > 40 for a in (img, want))
+        assert not want[:40].any()  # below the frame's label
+        drawn[:40] = False
+        # each drawn pixel within 1 px of one drawn through the scaled intrinsics and the other
+        # way round (mp4 blurs the edges); through the loaded calibration it was 29 % and 11 %
+        assert (drawn & _dilated(want)).sum() > 0.98 * drawn.sum()
+        assert (want & _dilated(drawn)).sum() > 0.98 * want.sum()
+
+
+def _dilated(mask):
+    return cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
 
 
 @pytest.mark.slow
