@@ -5,14 +5,15 @@ For each view count it runs the real pipeline twice:
 - live: the clip looped at its recorded 60 fps through the dropping pipeline,
   as a camera would feed it: end-to-end latency (from when the frame was due on the
   clip's timeline → handed to the sinks, so a source that cannot decode the clip at its
-  rate shows its backlog) p50/p99, poses per second, frames dropped, and the share of
-  the due frames the sources read in the time (below 100 %: the files fell behind);
+  rate shows its lag) p50/p99, poses per second, frames dropped (the sources' late skips
+  among them), and the share of the due frames the sources delivered (below 100 %: they
+  skipped frames past their time, undecoded, or fell behind);
 - fast: every frame, with backpressure: throughput (frame sets per second).
 
 The overhead beyond model inference is stated separately: per pose,
 ``e2e - (slowest view's ONNX inference time)``.
 
-    .venv/bin/python bench/pipeline.py [--seconds 8] [--views 1 4]
+    .venv/bin/python bench/pipeline.py [--seconds 8] [--views 1 2 4]
 """
 
 from __future__ import annotations
@@ -154,7 +155,7 @@ def overhead(views: int, seconds: float) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=8.0, help="live run length per view count")
-    ap.add_argument("--views", type=int, nargs="+", default=[1, 4])
+    ap.add_argument("--views", type=int, nargs="+", default=[1, 2, 4])
     ap.add_argument("--config", default=None, help="config for model, fitting and filter (default: shipped)")
     a = ap.parse_args(argv)
     global CONFIG
@@ -168,7 +169,7 @@ def main(argv=None) -> int:
           f"load average {os.getloadavg()[0]:.1f}")
     hdr = ("views", "live poses/s", "e2e p50 ms", "e2e p99 ms", "inference p50", "perception p50", "fit p50",
            "beyond inference p50", "beyond inference p99", "slots+fusion+filter p50", "frames in",
-           "read/due", "dropped", "fast sets/s")
+           "delivered/due", "dropped", "fast sets/s")
     print(" | ".join(hdr))
     for r in rows:
         print(" | ".join([

@@ -278,14 +278,14 @@ def test_a_video_read_late_in_real_time_skips_in_step_with_its_frames(tmp_path):
 
 
 def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, monkeypatch):
-    """Skipping only helps while a skip costs less than a frame period. Where it does not,
-    a run of skips never ends and nothing would come; after LATE_PROBE skips that did not
-    gain, the source plays every frame for SKIP_BACKOFF_NS instead, then tries again."""
+    """Skipping only catches up while a skip costs less than a frame period. Where it does
+    not, a run of skips would never end and nothing would come; a run lasts at most
+    MAX_SKIP_RUN_NS of wall time, then a frame is delivered, late as it is."""
     from mocapd.drivers.cameras import files
 
     folder = tmp_path / "imgs"
     folder.mkdir()
-    for i in range(60):
+    for i in range(80):
         cv2.imwrite(str(folder / f"f{i:03d}.png"), np.full((8, 8, 3), i, np.uint8))
     orig = files.ImageFolderCamera._next_image
 
@@ -294,16 +294,13 @@ def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, mon
         return orig(self)
 
     monkeypatch.setattr(files.ImageFolderCamera, "_next_image", slow)
-    monkeypatch.setattr(files, "SKIP_BACKOFF_NS", 200_000_000)  # 20 frames at 100 fps
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 100_000_000)  # ~5 steps
     src = _realtime("images", folder, fps=100.0, realtime=True)
-    got = [src.read(1.0).meta["index"] for _ in range(25)]
+    got = [src.read(1.0).meta["index"] for _ in range(8)]
     src.close()
-    assert len(got) == 25 and got == sorted(got)
-    assert got[-1] - got[0] == 24 + src.late_skipped
-    # a probe of LATE_PROBE skips per back-off, then the 20 frames of the back-off in a row
-    assert src.late_skipped in (files.LATE_PROBE, 2 * files.LATE_PROBE)
     steps = np.diff(got)
-    assert (steps == 1).sum() >= 20 and steps.max() == files.LATE_PROBE + 1
+    assert steps.min() >= 1 and 4 <= np.median(steps) <= 8     # ~5 skipped, then one delivered
+    assert src.late_skipped == got[-1] - got[0] - 7
 
 
 def test_sources_open_together_share_a_timeline_without_sync(tmp_path):

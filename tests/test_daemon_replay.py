@@ -607,7 +607,8 @@ def test_a_realtime_replay_that_falls_behind_says_so(tmp_path, monkeypatch):
                                       "realtime": True}],
                          "recording": {"enabled": False}, "outputs": []}, "<test>")  # fmt: skip
     run, err = _in_thread(lambda: run_replay(cfg, fast=False, components=_real_video_components(FakeRig())), 60)
-    assert err is None and run.frames >= 10
+    # (its skips cost as much as its reads: it skips runs of MAX_SKIP_RUN_NS, in vain)
+    assert err is None and run.frames >= 5
     speed = run.extra["recorded_span_s"] / run.extra["result_span_s"]
     assert 0.2 < speed < 0.7
     row = dict(summary_rows(run))["playback"]

@@ -40,12 +40,9 @@ IMAGE_SUFFIXES = cv2_capture.IMAGE_SUFFIXES
 
 log = logging.getLogger("mocapd.cameras")
 
-#: skips a realtime source tries in a row before it judges whether skipping gains on the
-#: schedule (a skip costs less than a frame period: one slow step alone does not decide)
-LATE_PROBE = 3
-#: after skips that did not gain, the file time a realtime source plays every frame before
-#: it tries skipping again
-SKIP_BACKOFF_NS = 1_000_000_000
+#: the longest a realtime source skips frames in a row (wall time) before it delivers one
+#: anyway, so a source that cannot even skip at its rate still gives ~10 frames a second
+MAX_SKIP_RUN_NS = 100_000_000
 
 
 class Timeline:
@@ -131,8 +128,7 @@ class _TimelineSource(CameraSource):
         self.loops = 0
         #: frames skipped undecoded in realtime play, being past their time (see the module)
         self.late_skipped = 0
-        self._late_run: list[int] | None = None  # this run of skips: [first one's lag, count]
-        self._skip_after = 0  # no skips before this timeline pts (a skip did not gain)
+        self._late_since: int | None = None  # when this run of skips began (monotonic ns)
 
     def join_timeline(self, timeline: Timeline) -> None:
         """Put this source on ``timeline`` (instead of :data:`SHARED`); call after opening and
@@ -167,28 +163,21 @@ class _TimelineSource(CameraSource):
         """Whether the frame at file time ``pts_ns`` (this pass's, before the loop offset) is
         skipped undecoded (subclasses ask before they decode): in realtime play, when it was
         due more than a frame period ago (the next one is due already), so the source catches
-        up with its timing as a camera does, by dropping. A run of skips goes on while it
-        gains on the schedule: once :data:`LATE_PROBE` skips have left the source no less
-        late than the run's first (a skip costs a frame period or more here), it plays every
-        frame for :data:`SKIP_BACKOFF_NS` before it tries again, so a source that cannot even
-        skip at its rate still delivers. The first frame sets the timeline's epoch and is
-        never late."""
+        up with its timing as a camera does, by dropping. A run of skips lasts at most
+        :data:`MAX_SKIP_RUN_NS`, then a frame is delivered however late, so a source that
+        cannot even skip at its rate still delivers. The first frame sets the timeline's
+        epoch and is never late."""
         if not self.cfg.realtime or self._timeline is None:
             return False
-        pts = pts_ns + self._loop_offset_ns
-        lag = time.monotonic_ns() - (self._t0 + pts)
-        run = self._late_run
-        if lag <= self._frame_period_ns() or pts < self._skip_after:
-            self._late_run = None
+        now = time.monotonic_ns()
+        if now - (self._t0 + pts_ns + self._loop_offset_ns) <= self._frame_period_ns():
+            self._late_since = None
             return False
-        if run is None:
-            self._late_run = [lag, 1]
-        elif run[1] >= LATE_PROBE and lag >= run[0]:
-            self._late_run = None
-            self._skip_after = pts + SKIP_BACKOFF_NS
+        if self._late_since is None:
+            self._late_since = now
+        elif now - self._late_since >= MAX_SKIP_RUN_NS:
+            self._late_since = None
             return False
-        else:
-            run[1] += 1
         return True
 
     def _next_wrapped(self) -> tuple[np.ndarray | None, int, dict]:
