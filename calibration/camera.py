@@ -196,7 +196,10 @@ class CameraModel:
         K scaled. Otherwise a crop or pad anchored at the top-left corner (K unchanged),
         allowed when each side differs by at most ``rtol`` — the Pose2Sim demo's
         videos are 1080 px wide where the 1088 px sensor was calibrated, and
-        triangulation on them fits best with the right-hand columns cut.
+        triangulation on them fits best with the right-hand columns cut. And a resolution
+        change of such a crop (the aspects within ``rtol``): scaled by the larger of the two
+        side ratios, the side that was not cut, then cropped (a half-size copy of those
+        videos, 540x960).
         Raises ValueError for anything else, and for a non-positive size.
         """
         w0, h0 = self.size_wh
@@ -212,6 +215,9 @@ class CameraModel:
             return self.scaled(sx, sy)
         if abs(sx - 1) <= rtol and abs(sy - 1) <= rtol:
             return self.with_intrinsics(size_wh=(w, h))
+        if abs(min(sx, sy) / max(sx, sy) - 1) <= rtol:
+            s = max(sx, sy)
+            return self.scaled(s).with_intrinsics(size_wh=(w, h))
         raise ValueError(f"camera {self.name!r}: calibrated at {w0}x{h0}, frames are {w}x{h}: "
                          "neither a resolution change nor a small crop")
 

@@ -78,6 +78,11 @@ def test_scaled_cropped_for_image_size():
     np.testing.assert_array_equal(vid.K, cam.K)
     with pytest.raises(ValueError):
         cam.for_image_size((640, 480))
+    # a half-size copy of those videos: scaled by the uncut side's ratio, then the columns cut
+    small = cam.for_image_size((540, 960))
+    assert small.size_wh == (540, 960)
+    np.testing.assert_allclose(small.K, half.K)
+    np.testing.assert_allclose(small.project(X), vid.project(X) * 0.5 - 0.25, atol=1e-6)
 
 
 def test_transform_world_keeps_projections():
