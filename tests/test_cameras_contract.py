@@ -27,10 +27,10 @@ from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai
 W, H, FPS = 160, 120, 40.0
 
 
-def _video(path):
+def _video(path, n=12):
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (W, H))
     assert vw.isOpened()
-    for i in range(12):
+    for i in range(n):
         img = np.full((H, W, 3), 20 * (i % 10), np.uint8)
         cv2.putText(img, str(i), (10, 60), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (255, 255, 255), 2)
         vw.write(img)
@@ -254,7 +254,7 @@ def test_a_file_read_late_in_real_time_drops_the_frames_past_their_time(tmp_path
     if not realtime:
         assert i == 1 and src.late_skipped == 0 and len(reads) == 2
         return
-    assert 7 <= i <= 9 and src.late_skipped == i - 1
+    assert 7 <= i <= 10 and i % 2 == 0 and src.late_skipped == i - 1   # on the SPARSE_STRIDE grid
     assert len(reads) == 2                                  # the skipped images were not decoded
     assert f.image_bgr[0, : (i + 1) * 10].min() == 200 and f.image_bgr[0, (i + 1) * 10 :].max() == 0
     assert f.timestamp_ns - first.timestamp_ns == round(i * 1e9 / FPS)   # on the file's time
@@ -263,15 +263,15 @@ def test_a_file_read_late_in_real_time_drops_the_frames_past_their_time(tmp_path
 def test_a_video_read_late_in_real_time_skips_in_step_with_its_frames(tmp_path):
     """A skipped video frame is grabbed, not decoded into an image: the frame delivered
     after the skips is the one its index and time name."""
-    v = _video(tmp_path / "v.avi")
+    v = _video(tmp_path / "v.avi", 24)
     src = _realtime("video", v, realtime=True)
     first = src.read(1.0)
     time.sleep(5.5 / FPS)
     f = src.read(1.0)
     g = src.read(1.0)
     src.close()
-    i = f.meta["index"]
-    assert 4 <= i <= 6 and src.late_skipped == i - 1 and g.meta["index"] == i + 1
+    i, j = f.meta["index"], g.meta["index"]   # then every other frame (files.SPARSE_STRIDE)
+    assert 4 <= i <= 8 and i % 2 == 0 and j == i + 2 and src.late_skipped == j - 2
     for fr in (f, g):   # _video writes frame k at grey level 20 * (k % 10)
         assert abs(int(np.median(fr.image_bgr)) - 20 * (fr.meta["index"] % 10)) <= 6
     assert f.timestamp_ns - first.timestamp_ns == pytest.approx(i * 1e9 / FPS, abs=2e6)
@@ -280,13 +280,14 @@ def test_a_video_read_late_in_real_time_skips_in_step_with_its_frames(tmp_path):
 def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, monkeypatch):
     """Skipping only catches up while a skip costs less than a frame period. Where it does
     not, a run of skips would never end and nothing would come; a run lasts at most
-    MAX_SKIP_RUN_NS of wall time, then a frame is delivered, late as it is."""
+    MAX_SKIP_RUN_NS of wall time, then a frame is delivered, late as it is (on the sparse
+    grid, which coarsens to MAX_SPARSE_STRIDE as the source keeps falling behind)."""
     from mocapd.drivers.cameras import files
 
     folder = tmp_path / "imgs"
     folder.mkdir()
-    for i in range(80):
-        cv2.imwrite(str(folder / f"f{i:03d}.png"), np.full((8, 8, 3), i, np.uint8))
+    for i in range(200):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), np.full((8, 8, 3), i % 256, np.uint8))
     orig = files.ImageFolderCamera._next_image
 
     def slow(self):  # every step, skipped or not, takes two frame periods
@@ -295,26 +296,55 @@ def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, mon
 
     monkeypatch.setattr(files.ImageFolderCamera, "_next_image", slow)
     monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 100_000_000)  # ~5 steps
-    src = _realtime("images", folder, fps=100.0, realtime=True)
-    got = [src.read(1.0).meta["index"] for _ in range(8)]
-    src.close()
-    steps = np.diff(got)
-    assert steps.min() >= 1 and 4 <= np.median(steps) <= 8     # ~5 skipped, then one delivered
-    assert src.late_skipped == got[-1] - got[0] - 7
+    with _realtime("images", folder, fps=100.0, realtime=True) as src:
+        got = [src.read(1.0) for _ in range(6)]
+    assert all(f is not None for f in got)
+    idx = [f.meta["index"] for f in got]
+    steps = np.diff(idx)
+    # each run ends within two grid frames of the coarsest grid: ~0.3 s a frame here
+    assert steps.min() >= 1 and steps.max() <= 2 * files.MAX_SPARSE_STRIDE
+    assert src.late_skipped == idx[-1] - idx[0] - 5
+
+
+def test_a_timeline_plays_a_sparse_grid_while_its_sources_fall_behind(monkeypatch):
+    """fell_behind: every source plays one frame in SPARSE_STRIDE for SPARSE_HOLD_NS; one that
+    falls behind again on that grid (a new run of skips) doubles it, up to MAX_SPARSE_STRIDE;
+    after a hold without any, every frame again, and the next fall starts at SPARSE_STRIDE."""
+    from mocapd.drivers.cameras import files
+
+    now = [10**12]
+    monkeypatch.setattr(files.time, "monotonic_ns", lambda: now[0])
+    tl = files.Timeline(epoch_ns=0)
+    assert tl.stride(now[0]) == 1
+    tl.fell_behind(False)
+    assert tl.stride(now[0]) == files.SPARSE_STRIDE
+    tl.fell_behind(False)                               # within the same run: no coarser
+    assert tl.stride(now[0]) == files.SPARSE_STRIDE
+    got = []
+    for _ in range(4):
+        tl.fell_behind(True)
+        got.append(tl.stride(now[0]))
+    assert got == [4, 8, 8, 8] and files.MAX_SPARSE_STRIDE == 8
+    now[0] += files.SPARSE_HOLD_NS - 1
+    assert tl.stride(now[0]) == 8
+    now[0] += 1
+    assert tl.stride(now[0]) == 1
+    tl.fell_behind(True)                                # a new episode starts fine again
+    assert tl.stride(now[0]) == files.SPARSE_STRIDE
 
 
 def test_sources_open_together_share_a_timeline_without_sync(tmp_path):
-    v = _video(tmp_path / "v.avi")
+    v = _video(tmp_path / "v.avi", 24)
     a = open_camera(CameraConfig(name="a", kind="video", path=str(v), realtime=True)).open()
     fa = [a.read(1.0) for _ in range(3)]
     time.sleep(0.2)                                   # b starts 0.2 s (8 frames) later
     b = open_camera(CameraConfig(name="b", kind="video", path=str(v), realtime=True)).open()
     fb = [b.read(1.0) for _ in range(3)]
     # same instant, same time: b's first frame is a's; then b drops the frames already past,
-    # as a camera read late does, and plays on a's time
+    # as a camera read late does, and plays on a's time (every other frame for a while)
     assert fb[0].timestamp_ns == fa[0].timestamp_ns and fb[0].meta["index"] == 0
     idx = [f.meta["index"] for f in fb]
-    assert idx[1] >= 6 and idx[2] == idx[1] + 1 and b.late_skipped == idx[1] - 1
+    assert idx[1] >= 6 and idx[2] == idx[1] + 2 and b.late_skipped == idx[2] - 2
     period = round(1e9 / FPS)
     for f in fb:
         assert abs(f.timestamp_ns - (fa[0].timestamp_ns + f.meta["index"] * period)) < 2_000_000

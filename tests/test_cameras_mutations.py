@@ -835,9 +835,10 @@ def test_a_recording_read_late_in_real_time_skips_frames_undecoded_with_their_de
         time.sleep(4.5 * 0.0333)                      # 4 more frames come due meanwhile
         f = cam.read(1.0)
         g = cam.read(1.0)
-    i = f.meta["recorded_seq"]
-    assert 3 <= i <= 5 and cam.late_skipped == i - 1 and g.meta["recorded_seq"] == i + 1
-    assert decoded == [0, i, i + 1] and cam.skipped == cam.skipped_depth == 0
+    # (then the frames on the grid of files.SPARSE_STRIDE, every other one, for a second)
+    i, j = f.meta["recorded_seq"], g.meta["recorded_seq"]
+    assert 4 <= i <= 6 and i % 2 == 0 and j == i + 2 and cam.late_skipped == j - 2
+    assert decoded == [0, i, j] and cam.skipped == cam.skipped_depth == 0
     for fr in (first, f, g):
         k = fr.meta["recorded_seq"]
         assert np.allclose(fr.depth_m, (1000 + 100 * k) / 1000), k

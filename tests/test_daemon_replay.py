@@ -608,7 +608,7 @@ def test_a_realtime_replay_that_falls_behind_says_so(tmp_path, monkeypatch):
                          "recording": {"enabled": False}, "outputs": []}, "<test>")  # fmt: skip
     run, err = _in_thread(lambda: run_replay(cfg, fast=False, components=_real_video_components(FakeRig())), 60)
     # (its skips cost as much as its reads: it skips runs of MAX_SKIP_RUN_NS, in vain)
-    assert err is None and run.frames >= 5
+    assert err is None and run.frames >= 3
     speed = run.extra["recorded_span_s"] / run.extra["result_span_s"]
     assert 0.2 < speed < 0.7
     row = dict(summary_rows(run))["playback"]
@@ -652,6 +652,39 @@ def test_a_realtime_replay_that_decodes_slower_than_its_rate_keeps_its_timing(tm
     assert "behind" not in dict(summary_rows(run))["playback"]
     assert f"late:imgs {late}" in dict(summary_rows(run))["drops"]
     assert run.summary["e2e"]["p99"] < 100.0
+
+
+def test_a_realtime_replay_of_two_views_keeps_its_sets_whole_while_one_drops_frames(tmp_path, monkeypatch):
+    """Two cameras played in real time, each decoding slower than its rate: each drops the
+    frames past its time, on its own they dropped different ones, and the grouper got views
+    of different instants, sets of one view each (on the demo, 36 of 63). While a source of
+    a timeline drops, every one plays only the frames of one common grid
+    (files.SPARSE_STRIDE), so the sets stay whole."""
+    import time as _time
+
+    import cv2
+
+    from mocapd.daemon.config import validate_dict
+
+    for name in ("a", "b"):
+        (tmp_path / name).mkdir()
+        for i in range(80):
+            cv2.imwrite(str(tmp_path / name / f"f{i:03d}.png"), np.full((24, 32, 3), i * 3, np.uint8))
+    imread = cv2.imread
+
+    def slow(p, *a):  # decoding takes 1.3 (b) and 1.7 (a) frame periods
+        _time.sleep(0.017 if f"{tmp_path / 'a'}" in str(p) else 0.013)
+        return imread(p, *a)
+
+    monkeypatch.setattr(cv2, "imread", slow)
+    cams = [{"name": n, "kind": "images", "path": str(tmp_path / n), "fps": 100, "realtime": True}
+            for n in ("a", "b")]  # fmt: skip
+    cfg = validate_dict({"cameras": cams, "recording": {"enabled": False}, "outputs": []}, "<test>")
+    run, err = _in_thread(lambda: run_replay(cfg, fast=False, components=_real_video_components(FakeRig())), 60)
+    assert err is None
+    sv, drops = run.stats["set_views"], run.stats["drops"]
+    assert drops["late:a"] >= 10 and drops["late:b"] >= 10      # neither kept every frame
+    assert sv.get(2, 0) >= 15 and sv.get(1, 0) <= 0.2 * sv.get(2, 0), sv
 
 
 def test_the_keypoint_filter_restarts_when_the_person_is_reacquired(tmp_path):

@@ -43,6 +43,12 @@ log = logging.getLogger("mocapd.cameras")
 #: the longest a realtime source skips frames in a row (wall time) before it delivers one
 #: anyway, so a source that cannot even skip at its rate still gives ~10 frames a second
 MAX_SKIP_RUN_NS = 100_000_000
+#: while a source of a timeline skips frames past their time, and for SPARSE_HOLD_NS after,
+#: every source of it plays only the frames on one grid of SPARSE_STRIDE frame periods, so
+#: the views of a rig still come from the same instants (the frame grouper's sets stay whole)
+SPARSE_STRIDE = 2
+MAX_SPARSE_STRIDE = 8
+SPARSE_HOLD_NS = 1_000_000_000
 
 
 class Timeline:
@@ -65,6 +71,8 @@ class Timeline:
         self._epoch = None if epoch_ns is None else int(epoch_ns)
         self._members: set[int] = set()
         self._spans: dict[int, int] = {}  # looping members: their length
+        self._sparse_until = 0  # monotonic ns: until then the members play the sparse grid
+        self._stride = SPARSE_STRIDE
 
     def join(self, src, first_pts_ns: int = 0) -> int:
         """Put ``src`` on this timeline (with its announced length when it loops); returns the
@@ -90,6 +98,22 @@ class Timeline:
             span = max(self._spans.values(), default=None)
         return end_ns if span is None else max(offset_ns + span, end_ns)
 
+    def fell_behind(self, sparse: bool) -> None:
+        """A member skipped a frame past its time: from now until :data:`SPARSE_HOLD_NS` on,
+        every member plays only the frames on the grid of :meth:`stride` periods; one that
+        falls behind on that grid doubles it (up to :data:`MAX_SPARSE_STRIDE`)."""
+        now = time.monotonic_ns()
+        with self._lock:
+            if now >= self._sparse_until:
+                self._stride = SPARSE_STRIDE
+            elif sparse:
+                self._stride = min(self._stride * 2, MAX_SPARSE_STRIDE)
+            self._sparse_until = now + SPARSE_HOLD_NS
+
+    def stride(self, now_ns: int) -> int:
+        """The grid the members play on now, in frame periods (1: every frame)."""
+        return self._stride if now_ns < self._sparse_until else 1
+
     def leave(self, src) -> None:
         """``src`` closed. Its loop length still counts while others of the rig play on: a
         source that ends early (``--max-frames``, a file that stops decoding) must not shorten
@@ -102,6 +126,7 @@ class Timeline:
             if not self._members:
                 self._epoch = None
                 self._spans.clear()
+                self._sparse_until = 0
 
 
 #: the timeline of the file-like sources that were given none, open at the same time
@@ -161,18 +186,30 @@ class _TimelineSource(CameraSource):
 
     def _late(self, pts_ns: int) -> bool:
         """Whether the frame at file time ``pts_ns`` (this pass's, before the loop offset) is
-        skipped undecoded (subclasses ask before they decode): in realtime play, when it was
-        due more than a frame period ago (the next one is due already), so the source catches
-        up with its timing as a camera does, by dropping. A run of skips lasts at most
+        skipped undecoded (subclasses ask before they decode): in realtime play, when the
+        next frame this source would deliver is due already, so it catches up with its timing
+        as a camera does, by dropping. A run of such skips lasts at most
         :data:`MAX_SKIP_RUN_NS`, then a frame is delivered however late, so a source that
-        cannot even skip at its rate still delivers. The first frame sets the timeline's
-        epoch and is never late."""
-        if not self.cfg.realtime or self._timeline is None:
+        cannot even skip at its rate still delivers. While a source of its timeline skips
+        (:meth:`Timeline.fell_behind`), every source of it delivers only the frames on one
+        grid of :data:`SPARSE_STRIDE` periods (the next one it would deliver is a stride
+        on): sources that dropped frames each on their own would leave a rig's frame grouper
+        with views of different instants, sets of one view each. The first frame sets the
+        timeline's epoch and is never late."""
+        tl = self._timeline
+        if not self.cfg.realtime or tl is None:
             return False
         now = time.monotonic_ns()
-        if now - (self._t0 + pts_ns + self._loop_offset_ns) <= self._frame_period_ns():
+        pts = pts_ns + self._loop_offset_ns
+        period = self._frame_period_ns()
+        stride = tl.stride(now)
+        if round(pts / period) % stride:
+            return True
+        if now - (self._t0 + pts) <= stride * period:
             self._late_since = None
             return False
+        # fell behind on a sparse grid it had kept (a new run of skips): a coarser grid
+        tl.fell_behind(stride > 1 and self._late_since is None)
         if self._late_since is None:
             self._late_since = now
         elif now - self._late_since >= MAX_SKIP_RUN_NS:
