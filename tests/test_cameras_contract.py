@@ -303,6 +303,29 @@ def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, mon
     assert src.late_skipped == got[-1] - got[0] - 7
 
 
+@pytest.mark.parametrize("kind", ["images", "video", "mcap", "synthetic", "fake"])
+def test_a_source_first_read_late_after_sync_timelines_still_gives_its_first_frame(tmp_path, kind):
+    """sync_timelines (``mocapd record``) sets the epoch before the first read; a source read
+    a few frame periods after it skipped its first frame as late when it was an image folder,
+    a synthetic or a fake camera (a video's and a recording's first frame were kept): the
+    recording of a rig lost the first frames of some of its cameras only. The first frame is
+    never late, whoever set the epoch; the frames after it are skipped to catch up."""
+    path = {"images": lambda: _images(tmp_path / "imgs"), "video": lambda: _video(tmp_path / "v.avi"),
+            "mcap": lambda: _mcap(tmp_path / "r.mcap")}.get(kind, lambda: "toy")()
+    src = open_camera(CameraConfig(name="cam", kind=kind, path=str(path), width=W, height=H, fps=FPS,
+                                   realtime=True)).open()  # fmt: skip
+    try:
+        epoch = sync_timelines([src])
+        time.sleep(4.5 / FPS)                         # 4 more frames come due before the first read
+        f = src.read(1.0)
+        g = src.read(1.0)
+    finally:
+        src.close()
+    index = "recorded_seq" if kind == "mcap" else "index"
+    assert f.meta[index] == 0 and f.meta["pts_ns"] == 0 and f.timestamp_ns == epoch
+    assert g.meta[index] >= 4 and src.late_skipped == g.meta[index] - 1
+
+
 def test_sources_open_together_share_a_timeline_without_sync(tmp_path):
     v = _video(tmp_path / "v.avi")
     a = open_camera(CameraConfig(name="a", kind="video", path=str(v), realtime=True)).open()

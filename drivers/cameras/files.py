@@ -129,6 +129,7 @@ class _TimelineSource(CameraSource):
         #: frames skipped undecoded in realtime play, being past their time (see the module)
         self.late_skipped = 0
         self._late_since: int | None = None  # when this run of skips began (monotonic ns)
+        self._started = False  # a first frame was taken (it is never late)
 
     def join_timeline(self, timeline: Timeline) -> None:
         """Put this source on ``timeline`` (instead of :data:`SHARED`); call after opening and
@@ -165,9 +166,10 @@ class _TimelineSource(CameraSource):
         due more than a frame period ago (the next one is due already), so the source catches
         up with its timing as a camera does, by dropping. A run of skips lasts at most
         :data:`MAX_SKIP_RUN_NS`, then a frame is delivered however late, so a source that
-        cannot even skip at its rate still delivers. The first frame sets the timeline's
-        epoch and is never late."""
-        if not self.cfg.realtime or self._timeline is None:
+        cannot even skip at its rate still delivers. The first frame is never late: it
+        sets the timeline's epoch, or (``sync_timelines``, whose epoch was set before the
+        first read) it is delivered at once and the frames after it catch up."""
+        if not self.cfg.realtime or self._timeline is None or not self._started:
             return False
         now = time.monotonic_ns()
         if now - (self._t0 + pts_ns + self._loop_offset_ns) <= self._frame_period_ns():
@@ -206,6 +208,7 @@ class _TimelineSource(CameraSource):
             while img is None:  # past its time: a camera would have dropped it
                 self.late_skipped += 1
                 img, pts, meta = self._next_wrapped()
+            self._started = True
             if self._timeline is None:
                 self._timeline = SHARED
                 self._t0 = SHARED.join(self, pts)
