@@ -71,6 +71,9 @@ def test_frames_limit_and_calibration(tmp_path):
             "right": CameraModel.from_fov("right", (160, 120), 50.0).with_pose(np.eye(3), [0.1, 0.0, 3.0])}
     save_calibration(cams, tmp_path / "calib.toml")
     cfg = write_config(tmp_path, '\n[rig]\ncalibration = "calib.toml"\n')
+    # as fast as read: played in real time, a camera read late skips frames past their time,
+    # each camera its own, so the two need not record the same instants on a loaded machine
+    cfg.write_text(cfg.read_text().replace("fps = 30\n", "fps = 30\nrealtime = false\n"))
     out = tmp_path / "x.mcap"
     assert cli_main(["record", "-c", str(cfg), "-o", str(out), "--frames", "6"]) == 0
     r = read_recording(out)
