@@ -457,6 +457,44 @@ def wait_until(pred, timeout=5.0, step=0.01):
 
 
 # --------------------------------------------------------------------------- files
+class PacingSpy:
+    """``time`` for ``mocapd.drivers.cameras.files``: the real clock, with the waits of the
+    realtime pacing counted (``sleeps``)."""
+
+    def __init__(self):
+        self.sleeps = 0
+
+    @staticmethod
+    def monotonic_ns() -> int:
+        return time.monotonic_ns()
+
+    def sleep(self, s: float) -> None:
+        self.sleeps += 1
+        time.sleep(s)
+
+
+def timed_read(src, pacing: PacingSpy):
+    """``src.read`` measured: (frame, monotonic ns before the read, whether it waited for the
+    frame's time, how many frames it skipped as late)."""
+    n, k = pacing.sleeps, src.late_skipped
+    t_call = time.monotonic_ns()
+    f = src.read(1.0)
+    return f, t_call, pacing.sleeps != n, src.late_skipped - k
+
+
+def assert_caught_up(read, epoch_ns: int, period_ns: int, slack_ns: int = 1_000_000) -> None:
+    """``read`` (:func:`timed_read`'s) gave what a realtime source that skips the frames more
+    than a frame period past their time gives (``files._TimelineSource._late``): a frame due at
+    most a period before the read began and, where the read skipped, one already due, delivered
+    without a wait (the one before it was more than a period past). Measured, not assumed: a
+    loaded machine that wakes a sleep late moves the frame, not the verdict."""
+    f, t_call, waited, skipped = read
+    due = f.meta["pts_ns"]
+    assert due >= t_call - epoch_ns - period_ns - slack_ns, (
+        f"frame due at {due / 1e6:.1f} ms, read at {(t_call - epoch_ns) / 1e6:.1f} ms: behind")
+    assert not (skipped and waited), f"skipped {skipped} frame(s), then waited for one not yet due"
+
+
 def write_video(path, frames, fps: float, fourcc: str = "MJPG"):
     """Write BGR (or grey) uint8 ``frames`` (an iterable; the first sets the size) to ``path``;
     skips the test when this OpenCV build cannot write that codec. -> path"""

@@ -22,15 +22,23 @@ from mocapd.daemon.config import CameraConfig
 from mocapd.daemon.errors import DeviceError
 from mocapd.drivers.cameras import KINDS, CameraSource, open_camera, sync_timelines
 from mocapd.drivers.frame import Frame
-from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai
+from tests.camera_fakes import (
+    FakeOakWorld,
+    FakeV4L2World,
+    PacingSpy,
+    assert_caught_up,
+    make_fake_depthai,
+    timed_read,
+)
 
 W, H, FPS = 160, 120, 40.0
+PERIOD = round(1e9 / FPS)
 
 
-def _video(path):
+def _video(path, n=12):
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (W, H))
     assert vw.isOpened()
-    for i in range(12):
+    for i in range(n):
         img = np.full((H, W, 3), 20 * (i % 10), np.uint8)
         cv2.putText(img, str(i), (10, 60), cv2.FONT_HERSHEY_SIMPLEX, 1.0, (255, 255, 255), 2)
         vw.write(img)
@@ -38,9 +46,10 @@ def _video(path):
     return path
 
 
-def _images(folder):
+def _images(folder, n=12):
+    assert n <= W // 10
     folder.mkdir()
-    for i in range(12):
+    for i in range(n):
         img = np.zeros((H, W, 3), np.uint8)
         img[:, : (i + 1) * 10] = 200
         cv2.imwrite(str(folder / f"frame_{i:04d}.png"), img)
@@ -241,37 +250,55 @@ def test_a_file_read_late_in_real_time_drops_the_frames_past_their_time(tmp_path
     the demo on 2 cores: ~0.4 s behind after 8 s, and growing). Now it drops the frames
     already past, undecoded, as a camera that is not read in time does; played as fast as
     read (realtime = false), it still gives every frame."""
-    folder = _images(tmp_path / "imgs")
+    from mocapd.drivers.cameras import files
+
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 10**10)  # (the cap on a run: its own test)
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
+    folder = _images(tmp_path / "imgs", 15)
     reads = []
     imread = cv2.imread
     monkeypatch.setattr(cv2, "imread", lambda p, *a: reads.append(p) or imread(p, *a))
     src = _realtime("images", folder, realtime=realtime)
-    first = src.read(1.0)
-    time.sleep(8.5 / FPS)                                   # 8 frames come due meanwhile
-    f = src.read(1.0)
-    src.close()
+    try:
+        first = src.read(1.0)
+        time.sleep(8.5 / FPS)                               # 8 frames come due meanwhile
+        read = timed_read(src, pacing)
+    finally:
+        src.close()
+    f = read[0]
     i = f.meta["index"]
     if not realtime:
         assert i == 1 and src.late_skipped == 0 and len(reads) == 2
         return
-    assert 7 <= i <= 9 and src.late_skipped == i - 1
+    assert i >= 8 and src.late_skipped == i - 1
+    assert_caught_up(read, first.timestamp_ns, PERIOD)
     assert len(reads) == 2                                  # the skipped images were not decoded
     assert f.image_bgr[0, : (i + 1) * 10].min() == 200 and f.image_bgr[0, (i + 1) * 10 :].max() == 0
     assert f.timestamp_ns - first.timestamp_ns == round(i * 1e9 / FPS)   # on the file's time
 
 
-def test_a_video_read_late_in_real_time_skips_in_step_with_its_frames(tmp_path):
+def test_a_video_read_late_in_real_time_skips_in_step_with_its_frames(tmp_path, monkeypatch):
     """A skipped video frame is grabbed, not decoded into an image: the frame delivered
     after the skips is the one its index and time name."""
-    v = _video(tmp_path / "v.avi")
+    from mocapd.drivers.cameras import files
+
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 10**10)
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
+    v = _video(tmp_path / "v.avi", 24)
     src = _realtime("video", v, realtime=True)
-    first = src.read(1.0)
-    time.sleep(5.5 / FPS)
-    f = src.read(1.0)
-    g = src.read(1.0)
-    src.close()
+    try:
+        first = src.read(1.0)
+        time.sleep(5.5 / FPS)
+        reads = [timed_read(src, pacing) for _ in range(2)]
+    finally:
+        src.close()
+    (f, *_, skipped), (g, *_) = reads
     i = f.meta["index"]
-    assert 4 <= i <= 6 and src.late_skipped == i - 1 and g.meta["index"] == i + 1
+    assert i >= 5 and skipped == i - 1
+    # g is the next frame, unless the read of f took a frame period too long
+    assert g.meta["index"] == 2 + src.late_skipped
+    for read in reads:
+        assert_caught_up(read, first.timestamp_ns, PERIOD)
     for fr in (f, g):   # _video writes frame k at grey level 20 * (k % 10)
         assert abs(int(np.median(fr.image_bgr)) - 20 * (fr.meta["index"] % 10)) <= 6
     assert f.timestamp_ns - first.timestamp_ns == pytest.approx(i * 1e9 / FPS, abs=2e6)
@@ -296,10 +323,13 @@ def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, mon
     monkeypatch.setattr(files.ImageFolderCamera, "_next_image", slow)
     monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 100_000_000)  # ~5 steps
     src = _realtime("images", folder, fps=100.0, realtime=True)
-    got = [src.read(1.0).meta["index"] for _ in range(8)]
-    src.close()
+    try:
+        got = [src.read(1.0).meta["index"] for _ in range(8)]
+    finally:
+        src.close()
     steps = np.diff(got)
-    assert steps.min() >= 1 and 4 <= np.median(steps) <= 8     # ~5 skipped, then one delivered
+    # ~5 skipped, then one delivered (3: a loaded machine that makes a step take 50 ms)
+    assert steps.min() >= 1 and 3 <= np.median(steps) <= 8
     assert src.late_skipped == got[-1] - got[0] - 7
 
 
@@ -326,24 +356,34 @@ def test_a_source_first_read_late_after_sync_timelines_still_gives_its_first_fra
     assert g.meta[index] >= 4 and src.late_skipped == g.meta[index] - 1
 
 
-def test_sources_open_together_share_a_timeline_without_sync(tmp_path):
-    v = _video(tmp_path / "v.avi")
+def test_sources_open_together_share_a_timeline_without_sync(tmp_path, monkeypatch):
+    from mocapd.drivers.cameras import files
+
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 10**10)
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
+    v = _video(tmp_path / "v.avi", 40)                # 1 s: b cannot run out of frames catching up
     a = open_camera(CameraConfig(name="a", kind="video", path=str(v), realtime=True)).open()
-    fa = [a.read(1.0) for _ in range(3)]
-    time.sleep(0.2)                                   # b starts 0.2 s (8 frames) later
-    b = open_camera(CameraConfig(name="b", kind="video", path=str(v), realtime=True)).open()
-    fb = [b.read(1.0) for _ in range(3)]
+    b = None
+    try:
+        fa = [a.read(1.0) for _ in range(3)]
+        time.sleep(0.2)                               # b starts 0.2 s (8 frames) later
+        b = open_camera(CameraConfig(name="b", kind="video", path=str(v), realtime=True)).open()
+        reads = [timed_read(b, pacing) for _ in range(3)]
+    finally:
+        a.close()
+        if b is not None:
+            b.close()
     # same instant, same time: b's first frame is a's; then b drops the frames already past,
     # as a camera read late does, and plays on a's time
+    fb = [r[0] for r in reads]
     assert fb[0].timestamp_ns == fa[0].timestamp_ns and fb[0].meta["index"] == 0
     idx = [f.meta["index"] for f in fb]
-    assert idx[1] >= 6 and idx[2] == idx[1] + 1 and b.late_skipped == idx[1] - 1
+    assert idx[1] >= 6 and b.late_skipped == idx[2] - 2   # (idx[2] is idx[1] + 1 unless b was slow)
     period = round(1e9 / FPS)
     for f in fb:
         assert abs(f.timestamp_ns - (fa[0].timestamp_ns + f.meta["index"] * period)) < 2_000_000
-    assert abs(fb[2].timestamp_ns - time.monotonic_ns()) < 0.1e9
-    a.close()
-    b.close()
+    for read in reads[1:]:
+        assert_caught_up(read, fa[0].timestamp_ns, PERIOD)
     c = open_camera(CameraConfig(name="c", kind="video", path=str(v), realtime=True)).open()
     t0 = time.monotonic_ns()
     fc = c.read(1.0)

@@ -32,7 +32,15 @@ from mocapd.drivers.cameras import open_camera
 from mocapd.drivers.cameras.base import CameraSource, RawFrame
 from mocapd.drivers.cameras.grouping import FrameGrouper
 from mocapd.drivers.frame import Frame
-from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai, wait_until
+from tests.camera_fakes import (
+    FakeOakWorld,
+    FakeV4L2World,
+    PacingSpy,
+    assert_caught_up,
+    make_fake_depthai,
+    timed_read,
+    wait_until,
+)
 
 MS = 1_000_000
 
@@ -823,21 +831,26 @@ def test_a_recording_read_late_in_real_time_skips_frames_undecoded_with_their_de
     """Played in real time and read late, a recording drops the frames past their time as a
     file does (files._TimelineSource._late): their images are not decoded, their depth goes
     with them, and the frame delivered next carries its own depth."""
-    from mocapd.drivers.cameras import mcap_replay
+    from mocapd.drivers.cameras import files, mcap_replay
 
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 10**10)  # (the cap on a run: test_cameras_contract)
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
     path = tmp_path / "d.mcap"
-    _take_with_depth(path, 10)
+    _take_with_depth(path, 12)                        # (its images are 20 * seq: 12 at most)
     decoded = []
     dec = mcap_replay.decode_image
     monkeypatch.setattr(mcap_replay, "decode_image", lambda p: decoded.append(p["seq"]) or dec(p))
     with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=True)) as cam:
         first = cam.read(1.0)
         time.sleep(4.5 * 0.0333)                      # 4 more frames come due meanwhile
-        f = cam.read(1.0)
-        g = cam.read(1.0)
-    i = f.meta["recorded_seq"]
-    assert 3 <= i <= 5 and cam.late_skipped == i - 1 and g.meta["recorded_seq"] == i + 1
-    assert decoded == [0, i, i + 1] and cam.skipped == cam.skipped_depth == 0
+        reads = [timed_read(cam, pacing) for _ in range(2)]
+    (f, *_, skipped), (g, *_) = reads
+    i, j = f.meta["recorded_seq"], g.meta["recorded_seq"]
+    # j is i + 1 unless the read of f took a frame period too long
+    assert i >= 4 and skipped == i - 1 and j == 2 + cam.late_skipped
+    for read in reads:
+        assert_caught_up(read, first.timestamp_ns, 33_333_333)
+    assert decoded == [0, i, j] and cam.skipped == cam.skipped_depth == 0
     for fr in (first, f, g):
         k = fr.meta["recorded_seq"]
         assert np.allclose(fr.depth_m, (1000 + 100 * k) / 1000), k
