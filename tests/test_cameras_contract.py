@@ -56,14 +56,14 @@ def _images(folder, n=12):
     return folder
 
 
-def _mcap(path):
+def _mcap(path, n=12):
     from mocapd.drivers.recording import McapRecorder
 
     src = open_camera(CameraConfig(name="cam", kind="fake", width=W, height=H, fps=FPS, realtime=False))
     with src, McapRecorder(path) as rec:
         cm = CameraModel.from_fov("cam", (W, H), 60.0)
         rec.write_calibration({"cam": cm})
-        for _ in range(12):
+        for _ in range(n):
             rec.write_frame(src.read(1.0))
     return path
 
@@ -302,6 +302,40 @@ def test_a_video_read_late_in_real_time_skips_in_step_with_its_frames(tmp_path, 
     for fr in (f, g):   # _video writes frame k at grey level 20 * (k % 10)
         assert abs(int(np.median(fr.image_bgr)) - 20 * (fr.meta["index"] % 10)) <= 6
     assert f.timestamp_ns - first.timestamp_ns == pytest.approx(i * 1e9 / FPS, abs=2e6)
+
+
+@pytest.mark.parametrize("kind", ["images", "video", "mcap"])
+def test_a_looping_file_read_late_skips_across_its_wrap(tmp_path, monkeypatch, kind):
+    """The skips run on over the end of a looping file: the first frame of the next pass is
+    skipped as well where it is past its time (a video's, decoded when the file reopened, was
+    delivered however late), and the frame delivered is the one due, on the timeline that
+    keeps running (the loop offset counted, the skipped last frames measuring the pass)."""
+    from mocapd.drivers.cameras import files
+
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 10**10)
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
+    n = 5
+    path = {"images": lambda: _images(tmp_path / "imgs", n), "video": lambda: _video(tmp_path / "v.avi", n),
+            "mcap": lambda: _mcap(tmp_path / "r.mcap", n)}[kind]()
+    kw = {"topic": "/cam/image"} if kind == "mcap" else {}
+    src = _realtime(kind, path, realtime=True, loop=True, **kw)
+    try:
+        first = src.read(1.0)
+        time.sleep(7.5 / FPS)                         # the rest of the pass and 2 frames of the next
+        reads = [timed_read(src, pacing) for _ in range(3)]
+    finally:
+        src.close()
+    index = "recorded_seq" if kind == "mcap" else "index"
+    for k, read in enumerate(reads):
+        f = read[0]
+        assert_caught_up(read, first.timestamp_ns, PERIOD)
+        if k == 0:
+            assert read[3] >= 6 and src.loops >= 1   # over the end
+    # each frame is where its place in the file says, the skipped ones counted
+    pos = len(reads) + src.late_skipped
+    assert f.meta[index] == pos % n and src.loops == pos // n
+    assert f.meta["pts_ns"] == pytest.approx(pos * PERIOD, abs=2e6)
+    assert f.timestamp_ns - first.timestamp_ns == f.meta["pts_ns"]
 
 
 def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, monkeypatch):

@@ -269,6 +269,8 @@ class VideoFileCamera(_TimelineSource):
         if self._reader is None:
             raise DeviceIOError(f"camera {self.name}: not open")
         r, self._first = self._first, None
+        if r is not None and self._late(r[1]):  # a pass's first frame, decoded at the (re)open
+            return None, r[1], {"index": r[0]}
         if r is None:
             late = self._late(self._reader.next_pts())
             try:
