@@ -180,14 +180,11 @@ class VideoReader:
         self.every = max(1, int(every))
         self.index = 0  # index of the next frame
         self._last_pts = -1
+        self._last_index = -1
 
     def read(self) -> tuple[int, int, np.ndarray] | None:
-        if self.capture is None:
-            raise DeviceIOError(f"video {self.path}: closed")
-        while self.index % self.every:
-            if not self.capture.grab():
-                return None
-            self.index += 1
+        if not self._to_every():
+            return None
         try:
             img, pos_ms, _ = self.capture.read()
         except DeviceIOError as e:
@@ -196,19 +193,32 @@ class VideoReader:
             return None
         return self._stamp(pos_ms) + (img,)
 
-    def next_pts(self) -> int:
-        """The next frame's expected time (one frame period on; its own is known once read)."""
-        if self._last_pts < 0:
-            return int(round(self.index * 1e9 / self.fps))
-        return self._last_pts + int(round(1e9 / self.fps))
-
-    def skip(self) -> tuple[int, int] | None:
-        """Step over the next frame without converting it: ``(index, pts_ns)``, or None at
-        the end (grab() still decodes a compressed stream, but leaves out the colour
-        conversion and copy, about half of a 1080p read)."""
+    def _to_every(self) -> bool:
+        """Grab past the frames ``every`` leaves out, to the next one read() gives (False: the end)."""
         if self.capture is None:
             raise DeviceIOError(f"video {self.path}: closed")
-        if not self.capture.grab():
+        while self.index % self.every:
+            if not self.capture.grab():
+                return False
+            self.index += 1
+        return True
+
+    def _next_index(self) -> int:
+        return -(-self.index // self.every) * self.every
+
+    def next_pts(self) -> int:
+        """The expected time of the frame read() (or skip()) gives next: frame periods on from
+        the last one's (its own is known once read)."""
+        n = self._next_index()
+        if self._last_pts < 0:
+            return int(round(n * 1e9 / self.fps))
+        return self._last_pts + int(round((n - self._last_index) * 1e9 / self.fps))
+
+    def skip(self) -> tuple[int, int] | None:
+        """Step over the frame read() would give next without converting it: ``(index,
+        pts_ns)``, or None at the end (grab() still decodes a compressed stream, but leaves
+        out the colour conversion and copy, about half of a 1080p read)."""
+        if not self._to_every() or not self.capture.grab():
             return None
         ts = self.capture.get(cv2.CAP_PROP_POS_MSEC)
         return self._stamp(float(ts) if ts and ts > 0 else None)
@@ -224,7 +234,7 @@ class VideoReader:
                 pts = t
         if i:
             pts = max(pts, self._last_pts + 1)
-        self._last_pts = pts
+        self._last_pts, self._last_index = pts, i
         return i, pts
 
     def __iter__(self) -> Iterator[tuple[int, int, np.ndarray]]:
