@@ -421,6 +421,7 @@ class _CameraWorker:
         self._reopened = False
         self._src_reconnects = 0
         self._late_closed = 0  # frames closed sources skipped past their time (realtime files)
+        self._late_lock = threading.Lock()  # a source's count moves to _late_closed in one step
         self.out_of_order = 0  # frames dropped for their timestamp
         self.reanchors = 0  # times this camera's clock was followed back (or past a bad stamp)
         self._episodes = 0
@@ -462,9 +463,11 @@ class _CameraWorker:
         return src
 
     def _close_src(self) -> None:
-        src, self.src = self.src, None
+        with self._late_lock:  # (stats() reads the count from another thread meanwhile)
+            src, self.src = self.src, None
+            if src is not None:
+                self._late_closed += getattr(src, "late_skipped", 0)
         if src is not None:
-            self._late_closed += getattr(src, "late_skipped", 0)
             try:
                 src.close()
             except Exception as e:
@@ -736,8 +739,9 @@ class _CameraWorker:
     @property
     def late_skipped(self) -> int:
         """Frames this camera's file sources skipped undecoded, past their time in realtime
-        play (``files.MAX_LATE_RUN_S``)."""
-        return self._late_closed + getattr(self.src, "late_skipped", 0)
+        play (``files._TimelineSource._late``)."""
+        with self._late_lock:
+            return self._late_closed + getattr(self.src, "late_skipped", 0)
 
     def stats(self) -> dict:
         failures, reconnects = self.failures, self.reconnects

@@ -1378,3 +1378,35 @@ def test_a_frame_that_cannot_get_a_camera_model_does_not_end_its_camera():
         assert pipe.workers["cam0"].alive
     finally:
         assert pipe.stop(3)
+
+
+def test_a_camera_late_count_read_while_its_source_closes_stays_whole():
+    """stats() reads each camera's late skips from another thread (a /metrics scrape, the
+    preview). _close_src let the source go before it added the source's count to the closed
+    ones', so a read in between lost that source's skips: ``late:<camera>``, a counter, went
+    down and came back (a counter reset to Prometheus). Here the read comes exactly then."""
+    from mocapd.daemon.pipeline import _CameraWorker
+
+    w = _CameraWorker(None, config(1).cameras[0], None)
+    seen, readers = [], []
+
+    class Src:
+        closed = False
+
+        @property
+        def late_skipped(self):  # asked by _close_src, which holds the count in its hands now
+            t = threading.Thread(target=lambda: seen.append(w.late_skipped), daemon=True)
+            t.start()
+            t.join(0.2)   # a read that waits (for the count to be whole) is let through afterwards
+            readers.append(t)
+            return 5
+
+        def close(self):
+            self.closed = True
+
+    w.src = src = Src()
+    w._close_src()
+    for t in readers:
+        t.join(5)
+    assert src.closed and w.src is None and w.late_skipped == 5
+    assert seen and all(n == 5 for n in seen), seen
