@@ -518,6 +518,9 @@ class _ScriptedVideo:
         ok, _ = self.read()
         return ok
 
+    def retrieve(self):
+        return (True, np.full((8, 8, 3), self.i % 256, np.uint8)) if self.i >= 0 else (False, None)
+
     def get(self, prop):
         if prop == cv2.CAP_PROP_POS_MSEC:
             return self.pos_ms[self.i] if 0 <= self.i < len(self.pos_ms) else 0.0
@@ -551,6 +554,29 @@ def test_video_frame_times_follow_the_container_and_never_go_back(monkeypatch, t
     assert pts[:3] == [0, 100 * MS, 200 * MS] and pts[4] == 400 * MS
     assert 200 * MS < pts[3] < 400 * MS
     assert all(b > a for a, b in zip(pts, pts[1:], strict=False))
+
+
+def test_a_variable_rate_video_read_late_judges_each_frame_by_its_own_time(monkeypatch, tmp_path):
+    """A variable-rate video played in real time and read late: whether a frame is past its
+    time was judged on a guess, the last frame's time + one period, so the first frame after
+    a pause in the recording (0, 33, 67 ms, then 1000 ms) was skipped as 40 ms late though it
+    was due a second later; its own time, known once grabbed, decides. On a virtual clock."""
+    from mocapd.drivers.cameras import files
+
+    c = VirtualClock()
+    fake_time = types.SimpleNamespace(monotonic=c.monotonic, sleep=c.sleep, monotonic_ns=c.monotonic_ns)
+    monkeypatch.setattr(cam_base, "time", fake_time)
+    monkeypatch.setattr(files, "time", fake_time)
+    path = _install_video(monkeypatch, tmp_path, pos_ms=[0.0, 1000 / 30, 2000 / 30, 1000.0, 1000 + 1000 / 30,
+                                                                  1000 + 2000 / 30])
+    with open_camera(CameraConfig(name="v", kind="video", path=str(path), realtime=True, fps=30)) as cam:
+        first = cam.read(1.0)
+        c.sleep(0.14)                                 # frames 1 and 2 are more than a period past
+        f = cam.read(2.0)
+        g = cam.read(2.0)
+    assert [f.meta["index"], g.meta["index"]] == [3, 4] and cam.late_skipped == 2
+    assert f.timestamp_ns - first.timestamp_ns == 1000 * MS       # delivered when its time came
+    assert int(f.image_bgr[0, 0, 0]) == 3 and int(g.image_bgr[0, 0, 0]) == 4   # the frames named
 
 
 def test_a_video_one_frame_short_is_whole_two_short_is_incomplete(monkeypatch, tmp_path):

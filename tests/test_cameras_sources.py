@@ -293,31 +293,29 @@ def _write_video(path, n: int, fps: float, step: int):
 
 
 @pytest.mark.parametrize("every", [1, 3])
-def test_video_reader_skip_and_next_pts_name_the_frame_read_gives_next(tmp_path, every):
-    """skip() steps over the frame read() would give next and next_pts() is its time, also
-    with every > 1: there skip() stepped over one of the frames read() grabs past anyway (the
-    next read gave the frame skip() was meant to leave out) and next_pts() was one frame period
-    on, not ``every``."""
+def test_video_reader_skip_steps_over_the_frame_read_gives_next(tmp_path, every):
+    """skip() steps over the frame read() would give next, and retrieve() then gives its image
+    after all (read() in two steps), also with every > 1: there skip() stepped over one of the
+    frames read() grabs past anyway, so the next read gave the frame skip() was to leave out."""
     from mocapd.drivers.cameras.cv2_capture import VideoReader
 
     path = _write_video(tmp_path / "v.avi", 10, 20.0, 20)
     period = round(1e9 / 20)
     with VideoReader(path, every=every) as r:
-        assert r.next_pts() == 0 and r.read()[:2] == (0, 0)
+        assert r.read()[:2] == (0, 0)
         got = []
-        while True:
-            due = r.next_pts()
-            s = r.skip()
-            if s is None:
-                break
-            assert s == (s[0], due) and s[1] == s[0] * period, (s, due)
-            got.append(s[0])
-            due = r.next_pts()
-            f = r.read()
+        for k in range(10):
+            if k % 3 == 2:
+                f = r.read()
+            elif (s := r.skip()) is not None:
+                f = (*s, r.retrieve()) if k % 3 else (*s, None)
+            else:
+                f = None
             if f is None:
                 break
             i, t, img = f
-            assert t == due == i * period and abs(int(img.mean()) - 20 * i) <= 3, (i, t, due)
+            assert t == i * period, (i, t)
+            assert img is None or abs(int(img.mean()) - 20 * i) <= 3, (i, img.mean())
             got.append(i)
     assert got == list(range(every, 10, every))
 

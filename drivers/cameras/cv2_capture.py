@@ -42,12 +42,19 @@ class Capture:
         t_ns = time.monotonic_ns()
         if not ok or img is None:
             raise DeviceIOError(f"{self.what}: read returned no frame")
-        if img.ndim == 2:
-            img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-        elif img.shape[2] == 4:
-            img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
         ts = self._cap.get(cv2.CAP_PROP_POS_MSEC)
-        return img, (float(ts) if ts and ts > 0 else None), t_ns
+        return _bgr(img), (float(ts) if ts and ts > 0 else None), t_ns
+
+    def retrieve(self) -> np.ndarray:
+        """The image (BGR) of the frame the last grab() took; raises DeviceIOError where there
+        is none (read() is grab() then retrieve())."""
+        try:
+            ok, img = self._cap.retrieve()
+        except cv2.error as e:
+            raise DeviceIOError(f"{self.what}: retrieve failed: {e}") from e
+        if not ok or img is None:
+            raise DeviceIOError(f"{self.what}: retrieve returned no frame")
+        return _bgr(img)
 
     def grab(self) -> bool:
         """Advance one frame without decoding it (False at the end)."""
@@ -64,6 +71,14 @@ class Capture:
 
     def release(self) -> None:
         self._cap.release()
+
+
+def _bgr(img: np.ndarray) -> np.ndarray:
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    return img
 
 
 def device_node(device: str | int) -> Path:
@@ -180,7 +195,6 @@ class VideoReader:
         self.every = max(1, int(every))
         self.index = 0  # index of the next frame
         self._last_pts = -1
-        self._last_index = -1
 
     def read(self) -> tuple[int, int, np.ndarray] | None:
         if not self._to_every():
@@ -203,25 +217,26 @@ class VideoReader:
             self.index += 1
         return True
 
-    def _next_index(self) -> int:
-        return -(-self.index // self.every) * self.every
-
-    def next_pts(self) -> int:
-        """The expected time of the frame read() (or skip()) gives next: frame periods on from
-        the last one's (its own is known once read)."""
-        n = self._next_index()
-        if self._last_pts < 0:
-            return int(round(n * 1e9 / self.fps))
-        return self._last_pts + int(round((n - self._last_index) * 1e9 / self.fps))
-
     def skip(self) -> tuple[int, int] | None:
         """Step over the frame read() would give next without converting it: ``(index,
         pts_ns)``, or None at the end (grab() still decodes a compressed stream, but leaves
-        out the colour conversion and copy, about half of a 1080p read)."""
+        out the colour conversion and copy, about half of a 1080p read). :meth:`retrieve`
+        then gives its image after all: skip() and retrieve() are read(), with the frame's own
+        time known before its image is made."""
         if not self._to_every() or not self.capture.grab():
             return None
         ts = self.capture.get(cv2.CAP_PROP_POS_MSEC)
         return self._stamp(float(ts) if ts and ts > 0 else None)
+
+    def retrieve(self) -> np.ndarray | None:
+        """The image of the frame :meth:`skip` just stepped over; None where it does not
+        convert (as a read that fails part way: the end)."""
+        if self.capture is None:
+            raise DeviceIOError(f"video {self.path}: closed")
+        try:
+            return self.capture.retrieve()
+        except DeviceIOError:
+            return None
 
     def _stamp(self, pos_ms: float | None) -> tuple[int, int]:
         """(index, pts_ns) of the frame just read: the container's time while it moves forward."""
@@ -234,7 +249,7 @@ class VideoReader:
                 pts = t
         if i:
             pts = max(pts, self._last_pts + 1)
-        self._last_pts, self._last_index = pts, i
+        self._last_pts = pts
         return i, pts
 
     def __iter__(self) -> Iterator[tuple[int, int, np.ndarray]]:

@@ -272,13 +272,14 @@ class VideoFileCamera(_TimelineSource):
         if r is not None and self._late(r[1]):  # a pass's first frame, decoded at the (re)open
             return None, r[1], {"index": r[0]}
         if r is None:
-            late = self._late(self._reader.next_pts())
-            try:
-                r = self._reader.skip() if late else self._reader.read()
+            try:  # grabbed first: its own time (a variable-rate file's) says whether it is late
+                g = self._reader.skip()
+                if g is not None and self._late(g[1]):
+                    return None, g[1], {"index": g[0]}
+                img = None if g is None else self._reader.retrieve()
             except DeviceIOError as e:
                 raise DeviceIOError(f"camera {self.name}: {e}") from e
-            if late and r is not None:
-                return None, r[1], {"index": r[0]}
+            r = None if img is None else (*g, img)
         if r is None:
             self._check_complete()
             raise EndOfStream()
