@@ -22,9 +22,17 @@ from mocapd.daemon.config import CameraConfig
 from mocapd.daemon.errors import DeviceError
 from mocapd.drivers.cameras import KINDS, CameraSource, open_camera, sync_timelines
 from mocapd.drivers.frame import Frame
-from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai
+from tests.camera_fakes import (
+    FakeOakWorld,
+    FakeV4L2World,
+    PacingSpy,
+    assert_caught_up,
+    make_fake_depthai,
+    timed_read,
+)
 
 W, H, FPS = 160, 120, 40.0
+PERIOD = round(1e9 / FPS)
 
 
 def _video(path, n=12):
@@ -38,23 +46,24 @@ def _video(path, n=12):
     return path
 
 
-def _images(folder):
+def _images(folder, n=12):
+    assert n <= W // 10
     folder.mkdir()
-    for i in range(12):
+    for i in range(n):
         img = np.zeros((H, W, 3), np.uint8)
         img[:, : (i + 1) * 10] = 200
         cv2.imwrite(str(folder / f"frame_{i:04d}.png"), img)
     return folder
 
 
-def _mcap(path):
+def _mcap(path, n=12):
     from mocapd.drivers.recording import McapRecorder
 
     src = open_camera(CameraConfig(name="cam", kind="fake", width=W, height=H, fps=FPS, realtime=False))
     with src, McapRecorder(path) as rec:
         cm = CameraModel.from_fov("cam", (W, H), 60.0)
         rec.write_calibration({"cam": cm})
-        for _ in range(12):
+        for _ in range(n):
             rec.write_frame(src.read(1.0))
     return path
 
@@ -241,40 +250,93 @@ def test_a_file_read_late_in_real_time_drops_the_frames_past_their_time(tmp_path
     the demo on 2 cores: ~0.4 s behind after 8 s, and growing). Now it drops the frames
     already past, undecoded, as a camera that is not read in time does; played as fast as
     read (realtime = false), it still gives every frame."""
-    folder = _images(tmp_path / "imgs")
+    from mocapd.drivers.cameras import files
+
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 10**10)  # (the cap on a run: its own test)
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
+    folder = _images(tmp_path / "imgs", 15)
     reads = []
     imread = cv2.imread
     monkeypatch.setattr(cv2, "imread", lambda p, *a: reads.append(p) or imread(p, *a))
     src = _realtime("images", folder, realtime=realtime)
-    first = src.read(1.0)
-    time.sleep(8.5 / FPS)                                   # 8 frames come due meanwhile
-    f = src.read(1.0)
-    src.close()
+    try:
+        first = src.read(1.0)
+        time.sleep(8.5 / FPS)                               # 8 frames come due meanwhile
+        read = timed_read(src, pacing)
+    finally:
+        src.close()
+    f = read[0]
     i = f.meta["index"]
     if not realtime:
         assert i == 1 and src.late_skipped == 0 and len(reads) == 2
         return
-    assert 7 <= i <= 10 and i % 2 == 0 and src.late_skipped == i - 1   # on the SPARSE_STRIDE grid
+    assert i >= 8 and i % 2 == 0 and src.late_skipped == i - 1   # on the SPARSE_STRIDE grid
+    assert_caught_up(read, first.timestamp_ns, PERIOD)
     assert len(reads) == 2                                  # the skipped images were not decoded
     assert f.image_bgr[0, : (i + 1) * 10].min() == 200 and f.image_bgr[0, (i + 1) * 10 :].max() == 0
     assert f.timestamp_ns - first.timestamp_ns == round(i * 1e9 / FPS)   # on the file's time
 
 
-def test_a_video_read_late_in_real_time_skips_in_step_with_its_frames(tmp_path):
+def test_a_video_read_late_in_real_time_skips_in_step_with_its_frames(tmp_path, monkeypatch):
     """A skipped video frame is grabbed, not decoded into an image: the frame delivered
     after the skips is the one its index and time name."""
+    from mocapd.drivers.cameras import files
+
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 10**10)
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
     v = _video(tmp_path / "v.avi", 24)
     src = _realtime("video", v, realtime=True)
-    first = src.read(1.0)
-    time.sleep(5.5 / FPS)
-    f = src.read(1.0)
-    g = src.read(1.0)
-    src.close()
-    i, j = f.meta["index"], g.meta["index"]   # then every other frame (files.SPARSE_STRIDE)
-    assert 4 <= i <= 8 and i % 2 == 0 and j == i + 2 and src.late_skipped == j - 2
+    try:
+        first = src.read(1.0)
+        time.sleep(5.5 / FPS)
+        reads = [timed_read(src, pacing) for _ in range(2)]
+    finally:
+        src.close()
+    (f, _, _, skipped, _), (g, *_) = reads
+    i = f.meta["index"]
+    # (after the first skip a grid frame is skipped only when the next grid frame is due)
+    assert i >= 4 and i % 2 == 0 and skipped == i - 1
+    # g is the next frame on the sparse grid, unless the read of f took a period too long
+    assert g.meta["index"] == 2 + src.late_skipped
+    for read in reads:
+        assert_caught_up(read, first.timestamp_ns, PERIOD)
     for fr in (f, g):   # _video writes frame k at grey level 20 * (k % 10)
         assert abs(int(np.median(fr.image_bgr)) - 20 * (fr.meta["index"] % 10)) <= 6
     assert f.timestamp_ns - first.timestamp_ns == pytest.approx(i * 1e9 / FPS, abs=2e6)
+
+
+@pytest.mark.parametrize("kind", ["images", "video", "mcap"])
+def test_a_looping_file_read_late_skips_across_its_wrap(tmp_path, monkeypatch, kind):
+    """The skips run on over the end of a looping file: the first frame of the next pass is
+    skipped as well where it is past its time (a video's, decoded when the file reopened, was
+    delivered however late), and the frame delivered is the one due, on the timeline that
+    keeps running (the loop offset counted, the skipped last frames measuring the pass)."""
+    from mocapd.drivers.cameras import files
+
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 10**10)
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
+    n = 5
+    path = {"images": lambda: _images(tmp_path / "imgs", n), "video": lambda: _video(tmp_path / "v.avi", n),
+            "mcap": lambda: _mcap(tmp_path / "r.mcap", n)}[kind]()
+    kw = {"topic": "/cam/image"} if kind == "mcap" else {}
+    src = _realtime(kind, path, realtime=True, loop=True, **kw)
+    try:
+        first = src.read(1.0)
+        time.sleep(7.5 / FPS)                         # the rest of the pass and 2 frames of the next
+        reads = [timed_read(src, pacing) for _ in range(3)]
+    finally:
+        src.close()
+    index = "recorded_seq" if kind == "mcap" else "index"
+    for k, read in enumerate(reads):
+        f = read[0]
+        assert_caught_up(read, first.timestamp_ns, PERIOD)
+        if k == 0:
+            assert read[3] >= 5 and src.loops >= 1   # over the end
+    # each frame is where its place in the file says, the skipped ones counted
+    pos = len(reads) + src.late_skipped
+    assert f.meta[index] == pos % n and src.loops == pos // n
+    assert f.meta["pts_ns"] == pytest.approx(pos * PERIOD, abs=2e6)
+    assert f.timestamp_ns - first.timestamp_ns == f.meta["pts_ns"]
 
 
 def test_a_source_that_cannot_even_skip_at_its_rate_still_delivers(tmp_path, monkeypatch):
@@ -333,24 +395,57 @@ def test_a_timeline_plays_a_sparse_grid_while_its_sources_fall_behind(monkeypatc
     assert tl.stride(now[0]) == files.SPARSE_STRIDE
 
 
-def test_sources_open_together_share_a_timeline_without_sync(tmp_path):
-    v = _video(tmp_path / "v.avi", 24)
+@pytest.mark.parametrize("kind", ["images", "video", "mcap", "synthetic", "fake"])
+def test_a_source_first_read_late_after_sync_timelines_still_gives_its_first_frame(tmp_path, kind):
+    """sync_timelines (``mocapd record``) sets the epoch before the first read; a source read
+    a few frame periods after it skipped its first frame as late when it was an image folder,
+    a synthetic or a fake camera (a video's and a recording's first frame were kept): the
+    recording of a rig lost the first frames of some of its cameras only. The first frame is
+    never late, whoever set the epoch; the frames after it are skipped to catch up."""
+    path = {"images": lambda: _images(tmp_path / "imgs"), "video": lambda: _video(tmp_path / "v.avi"),
+            "mcap": lambda: _mcap(tmp_path / "r.mcap")}.get(kind, lambda: "toy")()
+    src = open_camera(CameraConfig(name="cam", kind=kind, path=str(path), width=W, height=H, fps=FPS,
+                                   realtime=True)).open()  # fmt: skip
+    try:
+        epoch = sync_timelines([src])
+        time.sleep(4.5 / FPS)                         # 4 more frames come due before the first read
+        f = src.read(1.0)
+        g = src.read(1.0)
+    finally:
+        src.close()
+    index = "recorded_seq" if kind == "mcap" else "index"
+    assert f.meta[index] == 0 and f.meta["pts_ns"] == 0 and f.timestamp_ns == epoch
+    assert g.meta[index] >= 4 and src.late_skipped == g.meta[index] - 1
+
+
+def test_sources_open_together_share_a_timeline_without_sync(tmp_path, monkeypatch):
+    from mocapd.drivers.cameras import files
+
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 10**10)
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
+    v = _video(tmp_path / "v.avi", 40)                # 1 s: b cannot run out of frames catching up
     a = open_camera(CameraConfig(name="a", kind="video", path=str(v), realtime=True)).open()
-    fa = [a.read(1.0) for _ in range(3)]
-    time.sleep(0.2)                                   # b starts 0.2 s (8 frames) later
-    b = open_camera(CameraConfig(name="b", kind="video", path=str(v), realtime=True)).open()
-    fb = [b.read(1.0) for _ in range(3)]
+    b = None
+    try:
+        fa = [a.read(1.0) for _ in range(3)]
+        time.sleep(0.2)                               # b starts 0.2 s (8 frames) later
+        b = open_camera(CameraConfig(name="b", kind="video", path=str(v), realtime=True)).open()
+        reads = [timed_read(b, pacing) for _ in range(3)]
+    finally:
+        a.close()
+        if b is not None:
+            b.close()
     # same instant, same time: b's first frame is a's; then b drops the frames already past,
-    # as a camera read late does, and plays on a's time (every other frame for a while)
+    # as a camera read late does, and plays on a's time
+    fb = [r[0] for r in reads]
     assert fb[0].timestamp_ns == fa[0].timestamp_ns and fb[0].meta["index"] == 0
     idx = [f.meta["index"] for f in fb]
-    assert idx[1] >= 6 and idx[2] == idx[1] + 2 and b.late_skipped == idx[2] - 2
+    assert idx[1] >= 6 and b.late_skipped == idx[2] - 2   # (idx[2] is idx[1] + 1 unless b was slow)
     period = round(1e9 / FPS)
     for f in fb:
         assert abs(f.timestamp_ns - (fa[0].timestamp_ns + f.meta["index"] * period)) < 2_000_000
-    assert abs(fb[2].timestamp_ns - time.monotonic_ns()) < 0.1e9
-    a.close()
-    b.close()
+    for read in reads[1:]:
+        assert_caught_up(read, fa[0].timestamp_ns, PERIOD)
     c = open_camera(CameraConfig(name="c", kind="video", path=str(v), realtime=True)).open()
     t0 = time.monotonic_ns()
     fc = c.read(1.0)

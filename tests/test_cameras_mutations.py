@@ -32,7 +32,15 @@ from mocapd.drivers.cameras import open_camera
 from mocapd.drivers.cameras.base import CameraSource, RawFrame
 from mocapd.drivers.cameras.grouping import FrameGrouper
 from mocapd.drivers.frame import Frame
-from tests.camera_fakes import FakeOakWorld, FakeV4L2World, make_fake_depthai, wait_until
+from tests.camera_fakes import (
+    FakeOakWorld,
+    FakeV4L2World,
+    PacingSpy,
+    assert_caught_up,
+    make_fake_depthai,
+    timed_read,
+    wait_until,
+)
 
 MS = 1_000_000
 
@@ -510,6 +518,9 @@ class _ScriptedVideo:
         ok, _ = self.read()
         return ok
 
+    def retrieve(self):
+        return (True, np.full((8, 8, 3), self.i % 256, np.uint8)) if self.i >= 0 else (False, None)
+
     def get(self, prop):
         if prop == cv2.CAP_PROP_POS_MSEC:
             return self.pos_ms[self.i] if 0 <= self.i < len(self.pos_ms) else 0.0
@@ -543,6 +554,30 @@ def test_video_frame_times_follow_the_container_and_never_go_back(monkeypatch, t
     assert pts[:3] == [0, 100 * MS, 200 * MS] and pts[4] == 400 * MS
     assert 200 * MS < pts[3] < 400 * MS
     assert all(b > a for a, b in zip(pts, pts[1:], strict=False))
+
+
+def test_a_variable_rate_video_read_late_judges_each_frame_by_its_own_time(monkeypatch, tmp_path):
+    """A variable-rate video played in real time and read late: whether a frame is past its
+    time was judged on a guess, the last frame's time + one period, so the first frame after
+    a pause in the recording (0, 33, 67 ms, then 1000 ms) was skipped as 40 ms late though it
+    was due a second later; its own time, known once grabbed, decides. On a virtual clock."""
+    from mocapd.drivers.cameras import files
+
+    c = VirtualClock()
+    fake_time = types.SimpleNamespace(monotonic=c.monotonic, sleep=c.sleep, monotonic_ns=c.monotonic_ns)
+    monkeypatch.setattr(cam_base, "time", fake_time)
+    monkeypatch.setattr(files, "time", fake_time)
+    path = _install_video(monkeypatch, tmp_path, pos_ms=[0.0, 1000 / 30, 2000 / 30, 1000.0, 1000 + 1000 / 30,
+                                                                  1000 + 2000 / 30])
+    with open_camera(CameraConfig(name="v", kind="video", path=str(path), realtime=True, fps=30)) as cam:
+        first = cam.read(1.0)
+        c.sleep(0.14)                                 # frames 1 and 2 are more than a period past
+        f = cam.read(2.0)
+        g = cam.read(2.0)
+    # then the sparse grid of files.SPARSE_STRIDE periods for a second: 4 (slot 31) is off it
+    assert [f.meta["index"], g.meta["index"]] == [3, 5] and cam.late_skipped == 3
+    assert f.timestamp_ns - first.timestamp_ns == 1000 * MS       # delivered when its time came
+    assert int(f.image_bgr[0, 0, 0]) == 3 and int(g.image_bgr[0, 0, 0]) == 5   # the frames named
 
 
 def test_a_video_one_frame_short_is_whole_two_short_is_incomplete(monkeypatch, tmp_path):
@@ -823,21 +858,25 @@ def test_a_recording_read_late_in_real_time_skips_frames_undecoded_with_their_de
     """Played in real time and read late, a recording drops the frames past their time as a
     file does (files._TimelineSource._late): their images are not decoded, their depth goes
     with them, and the frame delivered next carries its own depth."""
-    from mocapd.drivers.cameras import mcap_replay
+    from mocapd.drivers.cameras import files, mcap_replay
 
+    monkeypatch.setattr(files, "MAX_SKIP_RUN_NS", 10**10)  # (the cap on a run: test_cameras_contract)
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
     path = tmp_path / "d.mcap"
-    _take_with_depth(path, 10)
+    _take_with_depth(path, 12)                        # (its images are 20 * seq: 12 at most)
     decoded = []
     dec = mcap_replay.decode_image
     monkeypatch.setattr(mcap_replay, "decode_image", lambda p: decoded.append(p["seq"]) or dec(p))
     with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=True)) as cam:
         first = cam.read(1.0)
         time.sleep(4.5 * 0.0333)                      # 4 more frames come due meanwhile
-        f = cam.read(1.0)
-        g = cam.read(1.0)
-    # (then the frames on the grid of files.SPARSE_STRIDE, every other one, for a second)
+        reads = [timed_read(cam, pacing) for _ in range(2)]
+    (f, _, _, skipped, _), (g, *_) = reads
     i, j = f.meta["recorded_seq"], g.meta["recorded_seq"]
-    assert 4 <= i <= 6 and i % 2 == 0 and j == i + 2 and cam.late_skipped == j - 2
+    # j is i + 1 unless the read of f took a frame period too long
+    assert i >= 4 and skipped == i - 1 and j == 2 + cam.late_skipped
+    for read in reads:
+        assert_caught_up(read, first.timestamp_ns, 33_333_333)
     assert decoded == [0, i, j] and cam.skipped == cam.skipped_depth == 0
     for fr in (first, f, g):
         k = fr.meta["recorded_seq"]

@@ -292,6 +292,34 @@ def _write_video(path, n: int, fps: float, step: int):
     return path
 
 
+@pytest.mark.parametrize("every", [1, 3])
+def test_video_reader_skip_steps_over_the_frame_read_gives_next(tmp_path, every):
+    """skip() steps over the frame read() would give next, and retrieve() then gives its image
+    after all (read() in two steps), also with every > 1: there skip() stepped over one of the
+    frames read() grabs past anyway, so the next read gave the frame skip() was to leave out."""
+    from mocapd.drivers.cameras.cv2_capture import VideoReader
+
+    path = _write_video(tmp_path / "v.avi", 10, 20.0, 20)
+    period = round(1e9 / 20)
+    with VideoReader(path, every=every) as r:
+        assert r.read()[:2] == (0, 0)
+        got = []
+        for k in range(10):
+            if k % 3 == 2:
+                f = r.read()
+            elif (s := r.skip()) is not None:
+                f = (*s, r.retrieve()) if k % 3 else (*s, None)
+            else:
+                f = None
+            if f is None:
+                break
+            i, t, img = f
+            assert t == i * period, (i, t)
+            assert img is None or abs(int(img.mean()) - 20 * i) <= 3, (i, img.mean())
+            got.append(i)
+    assert got == list(range(every, 10, every))
+
+
 def test_video_reader_every_nth_frame_and_clear_errors(tmp_path):
     """The one frame-by-frame video reader (camera source, calibration, keypoints verb)."""
     from mocapd.daemon.errors import DeviceNotAvailable

@@ -154,6 +154,7 @@ class _TimelineSource(CameraSource):
         #: frames skipped undecoded in realtime play, being past their time (see the module)
         self.late_skipped = 0
         self._late_since: int | None = None  # when this run of skips began (monotonic ns)
+        self._started = False  # a first frame was taken (it is never late)
 
     def join_timeline(self, timeline: Timeline) -> None:
         """Put this source on ``timeline`` (instead of :data:`SHARED`); call after opening and
@@ -194,10 +195,11 @@ class _TimelineSource(CameraSource):
         (:meth:`Timeline.fell_behind`), every source of it delivers only the frames on one
         grid of :data:`SPARSE_STRIDE` periods (the next one it would deliver is a stride
         on): sources that dropped frames each on their own would leave a rig's frame grouper
-        with views of different instants, sets of one view each. The first frame sets the
-        timeline's epoch and is never late."""
+        with views of different instants, sets of one view each. The first frame is never
+        late: it sets the timeline's epoch, or (``sync_timelines``, whose epoch was set before
+        the first read) it is delivered at once and the frames after it catch up."""
         tl = self._timeline
-        if not self.cfg.realtime or tl is None:
+        if not self.cfg.realtime or tl is None or not self._started:
             return False
         now = time.monotonic_ns()
         pts = pts_ns + self._loop_offset_ns
@@ -243,6 +245,7 @@ class _TimelineSource(CameraSource):
             while img is None:  # past its time: a camera would have dropped it
                 self.late_skipped += 1
                 img, pts, meta = self._next_wrapped()
+            self._started = True
             if self._timeline is None:
                 self._timeline = SHARED
                 self._t0 = SHARED.join(self, pts)
@@ -303,14 +306,17 @@ class VideoFileCamera(_TimelineSource):
         if self._reader is None:
             raise DeviceIOError(f"camera {self.name}: not open")
         r, self._first = self._first, None
+        if r is not None and self._late(r[1]):  # a pass's first frame, decoded at the (re)open
+            return None, r[1], {"index": r[0]}
         if r is None:
-            late = self._late(self._reader.next_pts())
-            try:
-                r = self._reader.skip() if late else self._reader.read()
+            try:  # grabbed first: its own time (a variable-rate file's) says whether it is late
+                g = self._reader.skip()
+                if g is not None and self._late(g[1]):
+                    return None, g[1], {"index": g[0]}
+                img = None if g is None else self._reader.retrieve()
             except DeviceIOError as e:
                 raise DeviceIOError(f"camera {self.name}: {e}") from e
-            if late and r is not None:
-                return None, r[1], {"index": r[0]}
+            r = None if img is None else (*g, img)
         if r is None:
             self._check_complete()
             raise EndOfStream()
