@@ -6,8 +6,9 @@ For each view count it runs the real pipeline twice:
   as a camera would feed it: end-to-end latency (from when the frame was due on the
   clip's timeline → handed to the sinks, so a source that cannot decode the clip at its
   rate shows its lag) p50/p99, poses per second, frames dropped (the sources' late skips
-  among them), and the share of the due frames the sources delivered (below 100 %: they
-  skipped frames past their time, undecoded, or fell behind);
+  among them), the share of the due frames the sources delivered (below 100 %: they
+  skipped frames past their time, undecoded, or fell behind) and of the fused sets that
+  held every view;
 - fast: every frame, with backpressure: throughput (frame sets per second).
 
 The overhead beyond model inference is stated separately: per pose,
@@ -87,6 +88,8 @@ def run(views: int, seconds: float) -> dict:
         live_over_p50=np.nanpercentile(over, 50), live_over_p99=np.nanpercentile(over, 99),
         live_rest_p50=np.nanpercentile(rest, 50), live_perc_p50=np.nanpercentile(perc, 50),
         live_frames_in=frames_in, live_drops=sum(stats["drops"].values()),
+        # the share of the fused sets that held every view
+        live_whole=stats["set_views"].get(views, 0) / max(1, sum(stats["set_views"].values())),
         live_read_frac=frames_in / (views * 60.0 * wall),
         perception_p50=summ.get("perception", {}).get("p50", np.nan),
     )
@@ -169,7 +172,7 @@ def main(argv=None) -> int:
           f"load average {os.getloadavg()[0]:.1f}")
     hdr = ("views", "live poses/s", "e2e p50 ms", "e2e p99 ms", "inference p50", "perception p50", "fit p50",
            "beyond inference p50", "beyond inference p99", "slots+fusion+filter p50", "frames in",
-           "delivered/due", "dropped", "fast sets/s")
+           "delivered/due", "dropped", "whole sets", "fast sets/s")
     print(" | ".join(hdr))
     for r in rows:
         print(" | ".join([
@@ -177,7 +180,7 @@ def main(argv=None) -> int:
             f"{r['live_inf_p50']:.1f}", f"{r['live_perc_p50']:.1f}", f"{r['live_fit_p50']:.1f}",
             f"{r['live_over_p50']:.1f}", f"{r['live_over_p99']:.1f}", f"{r['live_rest_p50']:.1f}",
             f"{r['live_frames_in']}", f"{100 * r['live_read_frac']:.0f} %", f"{r['live_drops']}",
-            f"{r['fast_sets_per_s']:.1f}",
+            f"{100 * r['live_whole']:.0f} %", f"{r['fast_sets_per_s']:.1f}",
         ]))
     print("beyond inference = end-to-end latency minus the slowest view's ONNX inference, per pose;")
     print("slots+fusion+filter = e2e minus perception and fitting: waits in the latest-value slots and hand-overs")
