@@ -1,4 +1,4 @@
-"""End-to-end pipeline benchmark on the Pose2Sim demo clip (1 view and 4).
+"""End-to-end pipeline benchmark on the Pose2Sim demo clip (1, 2 and 4 views).
 
 For each view count it runs the real pipeline twice:
 

@@ -1,7 +1,8 @@
 """``mocapd record``: the configured cameras to an MCAP file, no fitting.
 
-One reader thread per camera writes every fresh frame to the recorder (the
-recorder is lossless; a camera that drops out reconnects on its own and the
+One reader thread per camera writes every fresh frame to the recorder (a
+file played in real time skips the frames it is late for, as a camera drops
+them: ``drivers.cameras.files``; the recorder is lossless; a camera that drops out reconnects on its own and the
 recording goes on). The rig calibration (``rig.calibration``) is written
 first when there is one. Ctrl-C or SIGTERM stops intake and closes the file
 cleanly (a second Ctrl-C exits at once; the file still reads up to its last

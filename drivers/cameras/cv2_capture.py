@@ -57,7 +57,8 @@ class Capture:
         return _bgr(img)
 
     def grab(self) -> bool:
-        """Advance one frame without decoding it (False at the end)."""
+        """Advance one frame without converting it to an image (a compressed stream still
+        decodes it; False at the end)."""
         try:
             return bool(self._cap.grab())
         except cv2.error:
