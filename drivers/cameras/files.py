@@ -41,7 +41,7 @@ IMAGE_SUFFIXES = cv2_capture.IMAGE_SUFFIXES
 log = logging.getLogger("mocapd.cameras")
 
 #: the longest a realtime source skips frames in a row (wall time) before it delivers one
-#: anyway, so a source that cannot even skip at its rate still gives ~10 frames a second
+#: anyway, so a source that cannot even skip at its rate still delivers
 MAX_SKIP_RUN_NS = 100_000_000
 #: while a source of a timeline skips frames past their time, and for SPARSE_HOLD_NS after,
 #: every source of it plays only the frames on one grid of SPARSE_STRIDE frame periods, so
