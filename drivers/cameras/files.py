@@ -98,15 +98,16 @@ class Timeline:
             span = max(self._spans.values(), default=None)
         return end_ns if span is None else max(offset_ns + span, end_ns)
 
-    def fell_behind(self, sparse: bool) -> None:
+    def fell_behind(self, again: bool) -> None:
         """A member skipped a frame past its time: from now until :data:`SPARSE_HOLD_NS` on,
-        every member plays only the frames on the grid of :meth:`stride` periods; one that
-        falls behind on that grid doubles it (up to :data:`MAX_SPARSE_STRIDE`)."""
+        every member plays only the frames on the grid of :meth:`stride` periods; ``again``
+        (it fell behind on that grid, which it had kept) doubles it, up to
+        :data:`MAX_SPARSE_STRIDE`."""
         now = time.monotonic_ns()
         with self._lock:
             if now >= self._sparse_until:
                 self._stride = SPARSE_STRIDE
-            elif sparse:
+            elif again:
                 self._stride = min(self._stride * 2, MAX_SPARSE_STRIDE)
             self._sparse_until = now + SPARSE_HOLD_NS
 

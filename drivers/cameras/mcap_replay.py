@@ -139,16 +139,17 @@ class McapCamera(_TimelineSource):
             except _UNDECODABLE as e:
                 self._skip(m, e)
                 continue
+            # this frame's depth: the recorder writes it right after its image, at its time
             nxt = self._peek
+            paired = nxt is not None and nxt.topic == self._depth_topic and _ns_or_none(nxt) == t_rec
+            if paired:
+                self._next_msg()
             if late:
-                if nxt is not None and nxt.topic == self._depth_topic and _ns_or_none(nxt) == t_rec:
-                    self._next_msg()
                 self._last_rec_ns = t_rec
                 self._pending_depth = None
                 return None, t_rec - self._start_ns, {"recorded_ts_ns": t_rec}
             depth = None
-            if nxt is not None and nxt.topic == self._depth_topic and _ns_or_none(nxt) == t_rec:
-                self._next_msg()
+            if paired:
                 try:  # a colour PNG (no depth per pixel) does not decode, as for read_recording
                     d = decode_depth(nxt.payload)
                 except _UNDECODABLE as e:
