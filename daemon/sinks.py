@@ -444,10 +444,23 @@ class HardwareSink(Sink):
         self._shutdown(getattr(self, "_stop_timeout", 2.0))
 
     def _shutdown(self, timeout: float) -> None:
-        """Ease to neutral (slew-limited) for at most half the timeout, then safe off and close."""
+        """Ease to neutral (slew-limited) for at most half the timeout, then safe off and close.
+
+        An e-stop during the ease ends it at once (the safe-off follows). A sink whose link is
+        down (a fault's back-off) tries one connection to carry the safe-off, as for an e-stop
+        in the back-off: the actuators must not stay on their last command after the stop (a
+        sink that never connected never powered them: nothing to switch off)."""
         deadline = self.clock() + timeout / 2
-        if self.connected and not self.latch.tripped:
-            while not self.safety.at_neutral(1e-6) and self.clock() < deadline:
+        if not self.connected and self.reconnects:
+            try:
+                self.driver.open()
+                self.connected = True  # the off is sent below, never an enable or a command
+            except (DeviceError, OSError) as e:
+                self._error(e)
+                log.warning("output %s: stopping with the link down (%s): no safe-off sent", self.name, e)
+        elif self.connected and not self.latch.tripped:
+            while (not self.safety.at_neutral(1e-6) and self.clock() < deadline
+                   and not self.latch.tripped):  # fmt: skip
                 out = self.safety.ease_to_neutral(self.clock())
                 try:
                     self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi))

@@ -780,3 +780,64 @@ def test_a_serial_port_another_sink_holds_is_refused_and_retried_not_shared():
     la._tick(0.0)
     lb._tick(0.0)
     assert la.connected and lb.connected
+
+
+def test_a_stop_during_the_back_off_still_sends_the_safe_off(request):
+    """The link is down after a fault (a CAN send refused, a USB glitch) when the daemon is
+    stopped: one connection attempt carries the safe-off, as for an e-stop in the back-off.
+    (The sink closed without a word: the ODrive nodes stayed in closed loop on their last
+    position after mocapd had exited.)"""
+    chan = f"odrive-{request.node.name}"
+    rx = can.Bus(chan, interface="virtual")
+    s = hw_sink("odrive", 2, port=chan, interface="virtual", rate_hz=50, heartbeat_timeout_s=0)
+    try:
+        s._tick(0.0)
+        s._backoff = 5.0
+        _lose_the_port(s, 0.02)  # next retry at 5.02 s
+        while rx.recv(0.0) is not None:
+            pass
+        s._shutdown(0.2)
+        msgs = []
+        while (m := rx.recv(0.05)) is not None:
+            msgs.append(m)
+    finally:
+        rx.shutdown()
+    nodes = [c.index for c in s.cfg.channels]
+    assert [(m.arbitration_id, m.data[0]) for m in msgs] == [((n << 5) | 7, 1) for n in nodes]  # IDLE only
+    assert not s.connected and s.driver.link.bus is None
+
+
+def test_an_estop_during_the_stop_s_ease_to_neutral_ends_it_at_once():
+    """A clean stop eases to neutral for up to half its timeout; an e-stop meanwhile (the
+    operator, during a reload's teardown) switches the actuators off at once: the ease went on
+    commanding them until neutral or its deadline, the e-stop read only afterwards."""
+    chans = [c.model_copy(update={"max_speed": 100.0}) for c in channels("maestro", 2)]  # slow: a long ease
+    s = hw_sink("maestro", chans=chans, rate_hz=50, ramp_s=0.1)
+    bent = make_pose(np.full((24, 3), 0.7))
+    t = 0.0
+    for _ in range(300):
+        s.submit(bent)
+        s._tick(t)
+        t += 0.02
+    assert np.abs(s.last_command - s.retarget.neutral).max() > 50
+    drain(s)
+    sent = []
+    send = s.driver.send
+
+    def send_then_estop(cmds):
+        send(cmds)
+        sent.append(cmds)
+        if len(sent) == 2:
+            s.latch.trip("operator")
+
+    s.driver.send = send_then_estop
+    wire = []
+    write = s.driver.link.write
+    s.driver.link.write = lambda data: (wire.append(data), write(data))[1]
+    s.clock = time.monotonic  # _shutdown runs on the sink's own clock
+    s.safety._t_prev = time.monotonic()
+    t0 = time.monotonic()
+    s._shutdown(2.0)
+    assert len(sent) == 2 and time.monotonic() - t0 < 0.5
+    frames = decode_compact(b"".join(wire), {})
+    assert len(frames) == 3 and frames[-1] == {c.index: 0.0 for c in s.cfg.channels}  # then target 0: no pulses
