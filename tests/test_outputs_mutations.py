@@ -159,6 +159,24 @@ def test_dynamixel_profile_velocity_is_max_speed_in_0_229_rpm_units(unit, max_sp
     assert int.from_bytes(data[13:17], "little") == int(rpm / 0.229 + 1e-6)
 
 
+
+@pytest.mark.parametrize("max_speed", [50_000.0, 1e10])
+def test_a_dynamixel_max_speed_beyond_profile_velocity_s_range_writes_its_top(max_speed):
+    """X series Profile Velocity takes 0..32767 (0.229 rpm units); a channel's max_speed beyond
+    it (a rig tuned "fast" in deg/s) is written as 32767, the fastest limit the servo has: a value
+    over 32767 was a data range error the servo ignored (no on-device limit left), and from
+    ~5.9e9 deg/s int.to_bytes raised OverflowError in enable(), a tick fault on every connect
+    that latched the e-stop."""
+    s = sink("dynamixel", [chan(1, "deg", 180.0, 0.0, 359.0, max_speed=max_speed)], baudrate=1_000_000,
+             status_period_s=0)
+    s._tick(0.0)
+    data = drain(s)
+    s.driver.close()
+    assert s.connected and s.errors == 0 and not s.latch.tripped
+    assert data[:8] == bytes.fromhex("FF FF FD 00 FE 0C 00 83") and data[8:12] == bytes([112, 0, 4, 0])
+    assert int.from_bytes(data[13:17], "little") == 32767
+
+
 # ---------------------------------------------------------- serial transport
 def test_a_full_loop_buffer_is_a_reported_device_fault_not_a_crash():
     """docs/outputs.md: on loop:// nothing reads the buffer, so after a while each write fails

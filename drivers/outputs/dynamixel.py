@@ -24,6 +24,7 @@ ALERT = 0x80  # status packet Error bit 7: the servo's Hardware Error Status is 
 STATUS_ERRORS = {1: "result fail", 2: "instruction error", 3: "CRC error", 4: "data range error",
                  5: "data length error", 6: "data limit error", 7: "access error"}
 HARDWARE_ERROR_ADDRESS = 70  # X series, 1 byte
+PROFILE_VELOCITY_MAX = 32767  # X series Profile Velocity range 0..32767 (0.229 rpm units; 0 = no limit)
 HARDWARE_ERRORS = {0: "input voltage", 2: "overheating", 3: "motor encoder", 4: "electrical shock", 5: "overload"}
 
 

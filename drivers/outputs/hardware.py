@@ -343,8 +343,9 @@ class DynamixelDriver(Driver):
         """Profile Velocity from max_speed (on-device speed limit), then Torque Enable."""
         if self.cfg.profile_velocity_address >= 0:  # -1: a series without it
             per_s = {"deg": 1.0, "rad": 180.0 / math.pi, "turns": 360.0}
-            # X series: 0.229 rpm per unit = 1.374 deg/s; 0 would mean "no limit", so at least 1
-            vel = {int(i): max(1, int(c.max_speed * per_s[c.unit] / 1.374))
+            # X series: 0.229 rpm per unit = 1.374 deg/s; 0 would mean "no limit", so at least 1;
+            # at most the register's 32767 (a larger value is a data range error the servo ignores)
+            vel = {int(i): min(max(1, int(c.max_speed * per_s[c.unit] / 1.374)), dynamixel.PROFILE_VELOCITY_MAX)
                    for i, c in zip(self.index, self.channels, strict=True)}
             self.link.write(dynamixel.sync_write(self.cfg.profile_velocity_address, 4,
                                                  {i: v.to_bytes(4, "little") for i, v in vel.items()}))
