@@ -313,6 +313,9 @@ class HardwareSink(Sink):
             self._next_retry = now + self._backoff
             self._backoff = min(self._backoff * 2, self.reconnect_max_s)
             return
+        except Exception:  # not a device fault (a bug): a tick fault, but the port is not left open
+            self.driver.close()  # (unowned: the next connect opened it again beside it)
+            raise
         if self.reconnects or self.sent:
             log.info("output %s: reconnected", self.name)
         # the backoff resets once the link has carried commands for a second: a device that opens

@@ -841,3 +841,27 @@ def test_an_estop_during_the_stop_s_ease_to_neutral_ends_it_at_once():
     assert len(sent) == 2 and time.monotonic() - t0 < 0.5
     frames = decode_compact(b"".join(wire), {})
     assert len(frames) == 3 and frames[-1] == {c.index: 0.0 for c in s.cfg.channels}  # then target 0: no pulses
+
+
+def test_an_unexpected_fault_in_enable_closes_the_link_it_opened(tmp_path):
+    """enable() raising what no step expects (a bug, a value a library refuses) is a tick fault
+    (counted, the sink ticks on); the port it had opened is closed too. It stayed open, unowned:
+    the next connect opened the port again beside it, and on a real tty the old handle's
+    exclusive lock refused every retry ("in use by another process")."""
+    s = hw_sink("maestro", 2, rate_hz=50)
+    enable = s.driver.enable
+    calls = []
+
+    def enable_once_broken():
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError("a bug in enable")
+        enable()
+
+    s.driver.enable = enable_once_broken
+    with pytest.raises(RuntimeError):
+        s._tick(0.0)
+    assert not s.connected and s.driver.link.serial is None  # closed, not left open
+    s._tick(0.2)
+    assert s.connected and len(calls) == 2
+    s.driver.close()
