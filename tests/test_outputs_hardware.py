@@ -865,3 +865,27 @@ def test_an_unexpected_fault_in_enable_closes_the_link_it_opened(tmp_path):
     s._tick(0.2)
     assert s.connected and len(calls) == 2
     s.driver.close()
+
+
+@pytest.mark.parametrize("fd", [False, True])
+def test_a_dbc_message_longer_than_a_classic_can_frame_is_a_config_error(tmp_path, fd):
+    """A dbc output sends classic CAN frames: a message of 12 bytes (or a CAN FD one) is refused at
+    start naming the message. It was built and sent: every frame a classic bus refuses, the sink
+    reconnecting for ever (and python-can's virtual bus took it, so tests never saw it)."""
+    from mocapd.daemon.config import ChannelConfig
+    from mocapd.daemon.errors import ConfigError
+
+    dbc = TEST_DBC.replace("JointCmd: 8 Host", "JointCmd: 12 Host").replace("SG_ Mode : 32|8", "SG_ Mode : 88|8")
+    if fd:
+        dbc = dbc.replace("JointCmd: 12 Host", "JointCmd: 8 Host").replace("SG_ Mode : 88|8", "SG_ Mode : 32|8")
+        dbc += ('BA_DEF_ BO_ "VFrameFormat" ENUM "StandardCAN","ExtendedCAN","reserved","reserved",'
+                '"reserved","reserved","reserved","reserved","reserved","reserved","reserved","reserved",'
+                '"reserved","reserved","StandardCAN_FD","ExtendedCAN_FD";\n'
+                'BA_DEF_DEF_ "VFrameFormat" "StandardCAN";\nBA_ "VFrameFormat" BO_ 291 14;\n')
+    (tmp_path / "joint.dbc").write_text(dbc)
+    chans = [ChannelConfig(name="j0", index=0, joint="l_knee", angle="euler_x", unit="deg", neutral=0.0,
+                           min=-90.0, max=90.0, max_speed=1000.0, signal="S0")]
+    cfg = OutputConfig(kind="dbc", port="unused", interface="virtual", dbc="joint.dbc", message="JointCmd",
+                       channels=chans)
+    with pytest.raises(ConfigError, match="JointCmd.*(12-byte|CAN FD) frame"):
+        make_driver(cfg, config_dir=tmp_path)

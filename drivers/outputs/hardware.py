@@ -559,6 +559,11 @@ class DbcDriver(_CanDriver):
         if not p.is_absolute() and config_dir is not None:
             p = Path(config_dir) / p
         self.encoder = DbcEncoder(p, cfg.message, [c.signal for c in self.channels], cfg.static_signals)
+        n = self.encoder.msg.length
+        if n > 8 or self.encoder.msg.is_fd:  # CanLink sends classic frames (a bus without FD refuses them)
+            raise ConfigError(f"output {cfg.sink_name}: message {cfg.message!r} in {p.name} is a "
+                              f"{'CAN FD' if self.encoder.msg.is_fd else str(n) + '-byte'} frame: a dbc output "
+                              "sends classic CAN frames, 8 data bytes at most")
         for c in self.channels:
             lo, hi = self.encoder.signal_range(c.signal)
             if lo is not None and (c.min < lo or c.max > hi):
