@@ -41,7 +41,7 @@ class EstopLatch:
     """Emergency-stop latch shared by all sinks of a daemon.
 
     ``trip()`` only assigns attributes (no locks), so it is safe from a signal
-    handler); readers poll ``tripped`` every tick. A trip (of a latch not already
+    handler; readers poll ``tripped`` every tick. A trip (of a latch not already
     tripped) bumps ``generation``, so sinks see that a stop happened even if it was
     cleared between two of their ticks (``clear()`` leaves it as it is).
     """
