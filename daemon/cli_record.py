@@ -134,6 +134,15 @@ def record(cfg, out: Path, *, cameras: list[str] | None = None, duration_s: floa
             s.close()
 
 
+def _input_files(cfg) -> list[tuple[str, Path]]:
+    """(what it is, path) of each file the config reads: camera files and the calibration."""
+    files = [(f"the file of cameras[{i}] ({c.name})", cfg.resolve_path(c.path))
+             for i, c in enumerate(cfg.cameras) if c.path]
+    if cfg.rig.calibration:
+        files.append(("the rig calibration", cfg.resolve_path(cfg.rig.calibration)))
+    return files
+
+
 def main(args) -> int:
     from mocapd.daemon.config import load_config
 
@@ -142,6 +151,11 @@ def main(args) -> int:
         out = Path(args.out)
         if same_file(out, args.config):
             raise ConfigError(f"--out {out}: is the config file (it would be overwritten by the recording)")
+        # a camera's file or the rig calibration: read while the recording replaced it (the
+        # cameras are opened before the file is created, so the input was lost)
+        for what, path in _input_files(cfg):
+            if same_file(out, path):
+                raise ConfigError(f"--out {out}: is {what} (it would be overwritten by the recording)")
     else:
         folder = cfg.resolve_path(cfg.recording.dir)
         out = folder / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"

@@ -138,3 +138,28 @@ def test_the_output_may_not_be_the_config_file(tmp_path, capsys):
     before = cfg.read_text()
     assert cli_main(["record", "-c", str(cfg), "-o", str(cfg), "--frames", "2"]) == 2
     assert "is the config file" in capsys.readouterr().err and cfg.read_text() == before
+
+
+@pytest.mark.parametrize("which", ["camera", "calibration"])
+def test_the_output_may_not_be_a_file_the_config_reads(tmp_path, capsys, which):
+    """-o naming a camera's video or the rig calibration overwrote that input with the
+    recording (the cameras are opened first, so the recording even succeeded)."""
+    from mocapd.calibration.formats import save_calibration
+
+    video = tmp_path / "cam a.mp4"
+    import cv2
+
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
+    for i in range(5):
+        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    writer.release()
+    save_calibration({"v": CameraModel.from_fov("v", (64, 48), 60.0)}, tmp_path / "calib.toml")
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text('[[cameras]]\nname = "v"\nkind = "video"\npath = "cam a.mp4"\nrealtime = false\n'
+                   '[rig]\ncalibration = "calib.toml"\n')
+    target = video if which == "camera" else tmp_path / "calib.toml"
+    before = target.read_bytes()
+    assert cli_main(["record", "-c", str(cfg), "-o", str(target), "--frames", "2"]) == 2
+    err = capsys.readouterr().err
+    assert ("cameras[0] (v)" if which == "camera" else "rig calibration") in err
+    assert target.read_bytes() == before
