@@ -47,10 +47,12 @@ def _calibration(cfg) -> dict:
 
 
 class _Stop:
-    """Signal capture: handlers only set a flag; a second SIGINT exits at once."""
+    """Signal capture: handlers only set a flag; a second SIGINT exits at once.
+    ``doing``: what the stop does, for the log line (also used by ``mocapd replay``)."""
 
-    def __init__(self):
+    def __init__(self, doing: str = "closing the recording", logger: logging.Logger = log):
         self.event = threading.Event()
+        self.doing, self.log = doing, logger
         self._old: dict = {}
 
     def __enter__(self):
@@ -62,7 +64,7 @@ class _Stop:
     def _handle(self, signum, frame):
         if self.event.is_set() and signum == signal.SIGINT:
             raise KeyboardInterrupt
-        log.info("%s: stopping, closing the recording", signal.Signals(signum).name)
+        self.log.info("%s: stopping, %s", signal.Signals(signum).name, self.doing)
         self.event.set()
 
     def __exit__(self, *exc):

@@ -340,13 +340,15 @@ def check_inputs(cfg: Config, components: Components) -> None:
 
 def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = None,
                out_recording: str | Path | None = None, max_frames: int | None = None,
-               components: Components | None = None, preview=None, on_result=None) -> ReplayRun:
+               components: Components | None = None, preview=None, on_result=None,
+               stop: threading.Event | None = None) -> ReplayRun:
     """Run ``cfg``'s (file) cameras through the pipeline to their end (or ``max_frames``
     frame sets); collect every result.
 
     Raises MocapError when an input cannot be opened or decoded (before anything else
     starts, or as soon as the pipeline finds it); a file that stops decoding part way
-    is replayed as far as it goes and named in ``ReplayRun.extra["incomplete"]``."""
+    is replayed as far as it goes and named in ``ReplayRun.extra["incomplete"]``. ``stop``
+    set (a signal) or a KeyboardInterrupt ends it early with what was processed."""
     if max_frames is not None and max_frames < 1:
         raise ConfigError(f"--max-frames {max_frames}: at least 1")
     comp = components or default_components()
@@ -380,6 +382,8 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     try:
         while not pipe.wait_done(0.2):
             if enough.is_set() or pipe.source_errors:
+                break
+            if stop is not None and stop.is_set():
                 break
     except KeyboardInterrupt:
         log.warning("interrupted: writing what was processed")
@@ -500,11 +504,14 @@ def main(args) -> int:
         path = base.resolve_path(base.rig.calibration)
         log.info("replay: calibration from the config's [rig] calibration: %s", path)
         calib = load_calibration_any(path)
+    from mocapd.daemon.cli_record import _Stop
     from mocapd.daemon.preview import serve_for_cli
 
-    with serve_for_cli(cfg.preview, enabled=args.preview) as preview:
+    # SIGTERM (timeout, a job runner) as Ctrl-C: stop, write what was processed (it killed
+    # the replay outright: no POSES.npz, the recording cut off); a second Ctrl-C exits at once
+    with _Stop("writing what was processed", log) as st, serve_for_cli(cfg.preview, enabled=args.preview) as preview:
         run = run_replay(cfg, fast=not args.realtime, calibration=calib, out_recording=args.out_recording,
-                         max_frames=args.max_frames, preview=preview)
+                         max_frames=args.max_frames, preview=preview, stop=st.event)
     if not run.results:
         raise MocapError("no frame was processed (is the input readable?)")
     save_npz_deterministic(args.out_poses, results_to_arrays(run.results, run.cameras))

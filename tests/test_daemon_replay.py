@@ -738,3 +738,40 @@ def test_replay_loops_a_rig_as_sync_timelines_does(tmp_path):
     last = run.results[-1].timestamp_ns  # (the first 20 frame sets)
     assert replayed == {n: [t for t in alone[n] if t <= last] for n in "ab"}
     assert replayed["b"][8] == 1_000_000_000 and len(replayed["a"]) == 20
+
+
+_ENDLESS_REPLAY = """
+import sys
+sys.path[:0] = [{tests!r}, {root!r}]
+from daemon_fakes import FakeRig, FakeSink, make_components
+from mocapd.daemon import cli, replay
+replay.default_components = lambda: make_components(FakeRig(fps=30, file_time=True), [FakeSink()])
+print("starting", flush=True)
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_stops_a_replay_and_keeps_what_was_processed(tmp_path, sig):
+    """SIGTERM (``timeout``, a job runner, systemd) killed ``mocapd replay`` outright: no
+    POSES.npz, the recording cut off; Ctrl-C wrote both. Either now writes what was processed."""
+    import signal
+    import time
+
+    vid = _videos(tmp_path, 1)[0]
+    out = tmp_path / "p.npz"
+    script = tmp_path / "run.py"
+    script.write_text(_ENDLESS_REPLAY.format(tests=str(Path(__file__).parent), root=str(Path(__file__).parent.parent)))
+    proc = subprocess.Popen([sys.executable, str(script), "replay", str(vid), "--realtime", "--no-outputs",
+                             "--out-poses", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "starting"
+        time.sleep(3.0)
+        proc.send_signal(getattr(signal, sig))
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr and f"poses: {out}" in stdout
+    assert len(np.load(out)["timestamps_ns"]) > 3
