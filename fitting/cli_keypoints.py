@@ -173,6 +173,34 @@ def _camera_model(args, name: str, size_wh):
         raise ConfigError(f"{args.camera_calib}: {e}") from e
 
 
+def _check_outputs(args, src: Path) -> tuple[Path, Path | None]:
+    """The paths --out (``.npz`` appended when missing, as numpy does) and --overlay write,
+    checked before any frame is processed: their folders are made and must take a new file,
+    and neither may be the input, the calibration or the other. Raises MocapError naming
+    the option (a bad --out was a traceback after every frame; --overlay naming the input
+    overwrote the video being read)."""
+    from mocapd.daemon.errors import MocapError
+    from mocapd.daemon.writable import same_file, write_problem
+
+    out = Path(args.out).expanduser()
+    if out.suffix.lower() != ".npz":
+        out = out.with_name(out.name + ".npz")
+    paths = [("--out", args.out, out)]
+    if args.overlay:
+        paths.append(("--overlay", args.overlay, Path(args.overlay).expanduser()))
+    for option, given, p in paths:
+        if p.is_dir():
+            raise MocapError(f"{option} {given}: is a folder, not a file")
+        for what, other in (("the input", src), ("the calibration", args.camera_calib)):
+            if same_file(p, other):
+                raise MocapError(f"{option} {given}: is {what} (it would be overwritten)")
+        if (why := write_problem(p.parent)) is not None:
+            raise MocapError(f"{option} {given}: cannot write there ({why})")
+    if len(paths) == 2 and same_file(paths[0][2], paths[1][2]):
+        raise MocapError("--out and --overlay name the same file")
+    return out, (paths[1][2] if len(paths) == 2 else None)
+
+
 def main(args) -> int:
     import cv2
 
@@ -185,6 +213,7 @@ def main(args) -> int:
     if not src.exists():
         log.error("input %s does not exist", src)
         return 2
+    out, overlay = _check_outputs(args, src)
     cfg = ModelConfig(
         path=args.model,
         intra_op_threads=args.threads,
@@ -235,14 +264,13 @@ def main(args) -> int:
             rows["found"].append(bool((kp.conf > 0).any()))  # (a region without one keypoint is no person)
             rows["presence"].append(kp.presence)
             rows["rel_depth"].append(np.where(miss, np.nan, kp.rel_depth))
-        if args.overlay:
+        if overlay is not None:
             if writer is None:
-                Path(args.overlay).parent.mkdir(parents=True, exist_ok=True)
                 writer = cv2.VideoWriter(
-                    str(args.overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
+                    str(overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
                 )
                 if not writer.isOpened():
-                    log.error("cannot write overlay video %s", args.overlay)
+                    log.error("cannot write overlay video %s", overlay)
                     return 2
             writer.write(
                 draw_skeleton(img, rows["kp2d"][-1], rows["conf"][-1]) if rows["found"][-1] else img
@@ -253,23 +281,26 @@ def main(args) -> int:
     if T == 0:
         log.error("no frames read from %s", src)
         return 2
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(
-        out,
-        kp2d=np.asarray(rows["kp2d"], np.float64),
-        conf=np.asarray(rows["conf"], np.float64),
-        kp3d=np.asarray(rows["kp3d"], np.float64),
-        timestamps_ns=np.asarray(rows["timestamps_ns"], np.int64),
-        found=np.asarray(rows["found"], bool),
-        presence=np.asarray(rows["presence"], np.float64),
-        rel_depth=np.asarray(rows["rel_depth"], np.float64),
-        camera=np.asarray(cam.name),
-        K=cam.K,
-        dist=np.asarray(cam.dist, np.float64),
-        size_wh=np.asarray(cam.size_wh),
-        keypoint_names=np.asarray(HALPE_26),
-    )
+    try:
+        np.savez_compressed(
+            out,
+            kp2d=np.asarray(rows["kp2d"], np.float64),
+            conf=np.asarray(rows["conf"], np.float64),
+            kp3d=np.asarray(rows["kp3d"], np.float64),
+            timestamps_ns=np.asarray(rows["timestamps_ns"], np.int64),
+            found=np.asarray(rows["found"], bool),
+            presence=np.asarray(rows["presence"], np.float64),
+            rel_depth=np.asarray(rows["rel_depth"], np.float64),
+            camera=np.asarray(cam.name),
+            K=cam.K,
+            dist=np.asarray(cam.dist, np.float64),
+            size_wh=np.asarray(cam.size_wh),
+            keypoint_names=np.asarray(HALPE_26),
+        )
+    except OSError as e:
+        from mocapd.daemon.errors import MocapError
+
+        raise MocapError(f"--out {out}: cannot write it ({e.strerror or e})") from e
     found = int(np.sum(rows["found"]))
     print(
         f"{src}: {T} frames, person in {found} ({100.0 * found / T:.1f} %), detector runs {det.detections}; wrote {out}"

@@ -1001,3 +1001,33 @@ def test_a_detector_model_with_another_anchor_count_is_a_model_error(tmp_path):
     onnx.save(m, str(tmp_path / "det100.onnx"))
     with pytest.raises(ModelError, match=r"det100\.onnx: 100 boxes, anchors give 2254"):
         BlazePoseDetector(tmp_path / "det100.onnx", {})
+
+
+def test_keypoints_verb_checks_its_outputs_before_the_work(tmp_path, monkeypatch, capfd):
+    """--out in a folder that cannot be written raised a traceback after every frame was
+    processed; --overlay naming the input video overwrote the video it was reading; --out
+    without .npz printed a name numpy had not written (it appends .npz)."""
+    import cv2
+
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
+    monkeypatch.setattr(_ScriptedDetector, "script", ["body"] * 4)
+    vid = tmp_path / "cam one.mp4"
+    w = cv2.VideoWriter(str(vid), cv2.VideoWriter_fourcc(*"mp4v"), 30.0, (64, 48))
+    for i in range(4):
+        w.write(np.full((48, 64, 3), 50 * i, np.uint8))
+    w.release()
+    before = vid.read_bytes()
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    bad = blocker / "k.npz"                                   # under a file: cannot be made
+    assert main(["keypoints", str(vid), "--out", str(bad)]) == 2
+    err = capfd.readouterr().err
+    assert f"--out {bad}" in err and "Traceback" not in err
+    assert main(["keypoints", str(vid), "--out", str(tmp_path / "k.npz"), "--overlay", str(vid)]) == 2
+    assert "--overlay" in capfd.readouterr().err and vid.read_bytes() == before
+    assert not (tmp_path / "k.npz").exists()
+    assert main(["keypoints", str(vid), "--out", str(tmp_path / "kp")]) == 0
+    assert f"wrote {tmp_path / 'kp.npz'}" in capfd.readouterr().out and (tmp_path / "kp.npz").exists()
