@@ -464,4 +464,8 @@ def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0)
         reply = json.loads(line)
     except json.JSONDecodeError as e:
         raise MocapError(f"control socket {p}: bad reply {line!r}") from e
+    # the daemon's shape (handle()): a refusal {"ok": false, ...}, else the e-stop state too
+    if not isinstance(reply, dict) or not isinstance(reply.get("ok"), bool) or (
+            reply["ok"] and not isinstance(reply.get("estop"), bool)):
+        raise MocapError(f"control socket {p}: bad reply {line!r} (not a mocapd control reply)")
     return reply

@@ -185,3 +185,35 @@ def test_a_server_of_another_user_is_refused_by_its_peer_uid():
         p.kill()
         p.wait(5)
         shutil.rmtree(base, ignore_errors=True)
+
+
+@pytest.mark.parametrize("reply", [b"[1, 2]\n", b'{"ok": true}\n', b'"ok"\n'])
+def test_a_reply_that_is_not_the_daemons_is_a_clear_error(tmp_path, capsys, reply):
+    """A socket that answered JSON of another shape (a list, no "estop" key: another program,
+    another version) made ``mocapd estop`` end in a traceback."""
+    import threading
+
+    from mocapd.daemon.cli import main
+
+    d = tmp_path / "run"
+    d.mkdir(mode=0o700)
+    path = d / "control.sock"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    srv.bind(str(path))
+    srv.listen(1)
+
+    def answer():
+        conn, _ = srv.accept()
+        with conn:
+            conn.recv(1000)
+            conn.sendall(reply)
+
+    t = threading.Thread(target=answer, daemon=True)
+    t.start()
+    try:
+        assert main(["estop", "--socket", str(path)]) == 2
+    finally:
+        t.join(5)
+        srv.close()
+    err = capsys.readouterr().err
+    assert f"control socket {path}: bad reply" in err and "Traceback" not in err
