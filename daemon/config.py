@@ -91,6 +91,17 @@ class CameraConfig(Section):
     distance_m: float = Field(3.5, gt=0.3, lt=1000, description="synthetic without calibration: camera distance from the subject")
     rotate: Literal[0, 90, 180, 270] = Field(0, description="rotate frames clockwise by this many degrees")
 
+    @field_validator("name")
+    @classmethod
+    def _topic_name(cls, v: str) -> str:
+        # its recording's topics are /<name>/image...: a name replay could not read back
+        # (empty, or with a "/") lost the recording for replay
+        if not v.strip():
+            raise ValueError("a camera needs a name (its recorded topics are /<name>/image)")
+        if "/" in v:
+            raise ValueError("no '/' in a camera name (its recorded topics are /<name>/image)")
+        return v
+
 
 class RigConfig(Section):
     """The camera rig as a whole."""

@@ -723,3 +723,15 @@ def test_true_or_false_where_a_number_belongs_is_refused(tmp_path, text, want):
     assert (line, key) == want and "true or false is not a value for this key" in msg
     cfg = load_config(write(tmp_path, f"{CAMERA}[preview]\nenabled = 0\n[filter]\nenabled = 1\n"))
     assert cfg.preview.enabled is False and cfg.filter.enabled is True
+
+
+@pytest.mark.parametrize("name", ["", "  ", "left/top"])
+def test_a_camera_name_its_recording_could_not_be_replayed_under_is_refused(tmp_path, capsys, name):
+    """``name = ""`` or a name with "/" loaded, and mocapd record / the daemon wrote its frames
+    on a topic (``//image``, ``/left/top/image``) that replay does not read back as a camera:
+    "no /<camera>/image topic in this recording"."""
+    p = write(tmp_path, f'[[cameras]]\nname = "{name}"\nkind = "fake"\n')
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    assert any(prob[1] == 2 and prob[2] == "cameras[0].name" for prob in e.value.problems)
+    assert "/<name>/image" in str(e.value)
