@@ -108,7 +108,10 @@ def replay_config(inputs: list[str | Path], base: Config | None = None, *, realt
     d["recording"] = {**d["recording"], "enabled": False}
     if not outputs:
         d["outputs"] = []
-    if len(paths) == 1 and paths[0].suffix == ".mcap":
+    if len(paths) == 1 and paths[0].suffix.lower() == ".mcap":
+        if names:
+            raise ConfigError("--names: for video inputs; an MCAP's cameras keep the names they were "
+                              f"recorded under ({paths[0]})")
         cams = mcap_cameras(paths[0])
         d["cameras"] = [{"name": n, "kind": "mcap", "path": str(paths[0]), "topic": f"/{n}/image",
                          "realtime": realtime} for n in cams]
@@ -116,9 +119,19 @@ def replay_config(inputs: list[str | Path], base: Config | None = None, *, realt
         bad = [p for p in paths if p.suffix.lower() not in VIDEO_SUFFIXES]
         if bad:
             raise ConfigError(f"{bad[0]}: not a video file (or give exactly one .mcap)")
+        if names is not None and len(names) != len(paths):
+            raise ConfigError(f"--names: {len(names)} name(s) for {len(paths)} inputs (one per input)")
+        for n in names or ():
+            if not n.strip() or "/" in n:
+                raise ConfigError(f"--names: {n!r} cannot name a camera (not empty, no '/': its recorded "
+                                  "topics are /<name>/image)")
         ns = names or [p.stem for p in paths]
-        if len(ns) != len(paths) or len(set(ns)) != len(ns):
-            raise ConfigError("--names: one unique name per input")
+        for i, n in enumerate(ns):
+            if n in ns[:i]:
+                if names:
+                    raise ConfigError(f"--names: {n!r} twice (one unique name per input)")
+                raise ConfigError(f"{paths[ns.index(n)]} and {paths[i]}: the same name {n!r} (a camera is "
+                                  "named by its file's stem): give --names, one per input")
         d["cameras"] = [{"name": n, "kind": "video", "path": str(p), "realtime": realtime,
                          "read_timeout_s": 5.0} for n, p in zip(ns, paths, strict=True)]
     d["rig"] = {**d["rig"], "calibration": None}

@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from camera_fakes import cut_mp4, noisy_video  # noqa: E402
 from daemon_fakes import FakeRig, FakeSink, calibration_for, make_components  # noqa: E402
 
-from mocapd.daemon.errors import ConfigError  # noqa: E402
+from mocapd.daemon.errors import ConfigError, MocapError  # noqa: E402
 from mocapd.daemon.replay import (  # noqa: E402
     replay_config,
     results_to_arrays,
@@ -775,3 +775,29 @@ def test_a_signal_stops_a_replay_and_keeps_what_was_processed(tmp_path, sig):
     assert proc.returncode == 0, stderr
     assert "Traceback" not in stderr and f"poses: {out}" in stdout
     assert len(np.load(out)["timestamps_ns"]) > 3
+
+
+def test_replay_names_its_cameras_or_says_why_it_cannot(tmp_path):
+    """Two views in their own folders with one file name (cam1/video.mp4, cam2/video.mp4) were
+    refused with "--names: one unique name per input" though no --names was given; --names
+    with an MCAP was ignored without a word."""
+    a, b = tmp_path / "cam1" / "video.mp4", tmp_path / "cam2" / "video.mp4"
+    for p in (a, b):
+        p.parent.mkdir()
+        p.write_bytes(b"")
+    with pytest.raises(ConfigError, match=r"same name 'video'.*give --names") as e:
+        replay_config([a, b])
+    assert str(a) in str(e.value) and str(b) in str(e.value)
+    assert [c.name for c in replay_config([a, b], names=["cam1", "cam2"]).cameras] == ["cam1", "cam2"]
+    with pytest.raises(ConfigError, match=r"--names: 1 name\(s\) for 2 inputs"):
+        replay_config([a, b], names=["cam1"])
+    with pytest.raises(ConfigError, match="--names: 'x' twice"):
+        replay_config([a, b], names=["x", "x"])
+    with pytest.raises(ConfigError, match="--names: '' cannot name a camera"):
+        replay_config([a, b], names=["x", ""])          # --names "x,"
+    rec = tmp_path / "take.MCAP"
+    rec.write_bytes(b"")
+    with pytest.raises(MocapError, match="not an MCAP file|cannot read the recording"):
+        replay_config([rec])                      # read as the recording it is, whatever the case
+    with pytest.raises(ConfigError, match="--names: .*MCAP"):
+        replay_config([rec], names=["x"])
