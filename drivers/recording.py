@@ -999,6 +999,15 @@ def _why(m: RecordedMessage, e: Exception) -> str:
 def recording_cameras(path: str | Path) -> list[str]:
     """Sorted camera names (``/<camera>/image`` topics) of a recording: from the
     summary when the file is whole (fast), else by scanning what is readable."""
+    topics = recording_topics(path)
+    names = {t.strip("/").split("/")[0] for t in topics
+             if len(t.strip("/").split("/")) == 2 and t.endswith("/image")}
+    return sorted(names)
+
+
+def recording_topics(path: str | Path) -> list[str]:
+    """Every topic of a recording: from the summary when the file is whole (fast), else by
+    scanning what is readable."""
     path = Path(path)
     topics: list[str] = []
     try:
@@ -1015,9 +1024,7 @@ def recording_cameras(path: str | Path) -> list[str]:
         for _ in scan:
             pass
         topics = list(scan.report.topics)
-    names = {t.strip("/").split("/")[0] for t in topics
-             if len(t.strip("/").split("/")) == 2 and t.endswith("/image")}
-    return sorted(names)
+    return topics
 
 
 def _decode_into(rec: Recording, m: RecordedMessage, images: bool, depth: dict, masks: dict) -> None:

@@ -596,3 +596,30 @@ def test_the_known_lengths_of_a_rig_wrap_together_beside_an_unknown_one(tmp_path
     for s in srcs:
         s.close()
     assert got["a"][10] == got["b"][8] == got["u"][5] == 1000 and got["u"][10] == 2000
+
+
+@pytest.mark.parametrize("cut", [False, True])
+def test_an_mcap_camera_whose_topic_the_recording_lacks_fails_at_open_naming_what_it_has(tmp_path, cut):
+    """A [[cameras]] name (or topic) the recording does not hold replayed nothing: `mocapd
+    record` wrote an empty take and exited 0, replay -c said nothing of it."""
+    import dataclasses
+
+    from mocapd.daemon.errors import DeviceNotAvailable
+    from mocapd.drivers.recording import McapRecorder
+
+    syn = CameraConfig(name="left", kind="synthetic", path="toy", width=32, height=24, fps=30, realtime=False)
+    with open_camera(syn) as cam:
+        frames = [cam.read(1.0) for _ in range(4)]
+    path = tmp_path / "take.mcap"
+    with McapRecorder(path) as rec:
+        for i, f in enumerate(frames):
+            rec.write_frame(dataclasses.replace(f, timestamp_ns=10**12 + i * 33_333_333))
+    if cut:  # no summary: the readable part is what there is
+        path.write_bytes(path.read_bytes()[:-200])
+    with pytest.raises(DeviceNotAvailable, match=r"no topic /right/image .*/left/image"):
+        open_camera(CameraConfig(name="right", kind="mcap", path=str(path), realtime=False)).open()
+    with pytest.raises(DeviceNotAvailable, match=r"no topic /left/imag "):
+        open_camera(CameraConfig(name="x", kind="mcap", path=str(path), topic="/left/imag ",
+                                 realtime=False)).open()
+    with open_camera(CameraConfig(name="left", kind="mcap", path=str(path), realtime=False)) as cam:
+        assert cam.read(1.0) is not None

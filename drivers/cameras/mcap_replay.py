@@ -44,6 +44,7 @@ from mocapd.drivers.recording import (
     image_topic,
     iter_recording,
     payload_ns,
+    recording_topics,
     start_on_message_clock,
 )
 
@@ -86,6 +87,8 @@ class McapCamera(_TimelineSource):
         p = Path(self.cfg.path)
         if not p.is_file():
             raise DeviceNotAvailable(f"camera {self.name}: recording {p} does not exist")
+        if self.loops == 0 and self._start_ns is None:  # the first open: a name or topic it lacks
+            self._check_topic(p)
         self._scan = iter_recording(
             p, topics={self.topic, self._depth_topic, self._info_topic, TOPIC_CALIBRATION}
         )
@@ -99,6 +102,21 @@ class McapCamera(_TimelineSource):
             self._start_ns = int(meta["start_monotonic_ns"])
         if self.cfg.loop and self.loops == 0 and self._span is _UNREAD:
             self._span = self._summary_span()  # (once; sets the recording's frame period)
+
+    def _check_topic(self, p: Path) -> None:
+        """DeviceNotAvailable naming the recording's cameras when it has no ``self.topic``
+        (a misspelt camera name or topic replayed nothing, as an empty camera)."""
+        try:
+            topics = recording_topics(p)
+        except RecordingError as e:
+            raise DeviceNotAvailable(f"camera {self.name}: {e}") from e
+        except Exception as e:  # noqa: BLE001 - not an MCAP at all: iter_recording says so below
+            log.debug("camera %s: topics of %s not read (%s)", self.name, p, e)
+            return
+        if self.topic not in topics:
+            images = sorted(t for t in topics if t.endswith("/image")) or ["none"]
+            raise DeviceNotAvailable(f"camera {self.name}: recording {p} has no topic {self.topic} "
+                                     f"(its image topics: {', '.join(images)})")
 
     def _next_msg(self):
         m, self._peek = self._peek, (next(self._it, None) if self._it is not None else None)
