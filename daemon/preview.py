@@ -45,6 +45,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mocapd.daemon.errors import MocapError
 from mocapd.fitting.types import HALPE_BONES, SMPL_PARENTS
 
 log = logging.getLogger(__name__)
@@ -454,6 +455,11 @@ class PreviewServer:
                            "kp": kp_list, "skeleton": skel, "note": note})
 
 
+class PreviewUnavailable(MocapError, OSError):
+    """The page could not be served for a CLI verb (its port taken): an error the CLI prints
+    plainly (the bare OSError ended ``mocapd replay --preview`` in a traceback)."""
+
+
 @contextlib.contextmanager
 def serve_for_cli(cfg, enabled: bool = True, optional: bool = False):
     """For the replay and demo verbs: serve the page while the block runs and print its URL
@@ -466,7 +472,8 @@ def serve_for_cli(cfg, enabled: bool = True, optional: bool = False):
         server = PreviewServer.from_config(cfg).start()
     except OSError as e:
         if not optional:
-            raise
+            raise PreviewUnavailable(f"--preview: {e} (give [preview] port another port in the -c "
+                                     "config, or 0 for any free one)") from e
         print(f"(preview not available: {e})", flush=True)
         yield None
         return

@@ -801,3 +801,29 @@ def test_replay_names_its_cameras_or_says_why_it_cannot(tmp_path):
         replay_config([rec])                      # read as the recording it is, whatever the case
     with pytest.raises(ConfigError, match="--names: .*MCAP"):
         replay_config([rec], names=["x"])
+
+
+def test_replay_preview_on_a_taken_port_is_a_clear_error_before_the_replay(tmp_path, capsys, monkeypatch):
+    """``mocapd replay --preview`` with the page's port taken (a running daemon's page) ended
+    in an OSError traceback."""
+    import socket
+
+    from mocapd.daemon import cli
+    from mocapd.daemon import replay as replay_mod
+
+    started = []
+    monkeypatch.setattr(replay_mod, "run_replay", lambda *a, **k: started.append(1))
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    port = busy.getsockname()[1]
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"[preview]\nport = {port}\n")
+    try:
+        rc = cli.main(["replay", str(_videos(tmp_path, 1)[0]), "-c", str(cfg), "--preview",
+                       "--out-poses", str(tmp_path / "p.npz")])
+    finally:
+        busy.close()
+    err = capsys.readouterr().err
+    assert rc == 2 and f"127.0.0.1:{port}" in err and "[preview] port" in err and "Traceback" not in err
+    assert not started
