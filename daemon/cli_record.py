@@ -20,7 +20,7 @@ from datetime import datetime
 from pathlib import Path
 
 from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.writable import same_file
+from mocapd.daemon.writable import same_file, write_problem
 
 log = logging.getLogger("mocapd.record")
 
@@ -136,6 +136,19 @@ def record(cfg, out: Path, *, cameras: list[str] | None = None, duration_s: floa
             s.close()
 
 
+def _key_problem(cfg, loc: tuple, msg: str) -> ConfigError:
+    """A ConfigError naming file:line: key, as load_config reports its own problems."""
+    from mocapd.daemon.config import _Problems
+
+    try:
+        text = Path(cfg.source).read_text(encoding="utf-8") if cfg.source else None
+    except (OSError, UnicodeDecodeError):
+        text = None
+    probs = _Problems(cfg.source or "<config>", text)
+    probs.add(loc, msg)
+    return ConfigError(f"{probs.file}: 1 problem(s) in config", probs.items)
+
+
 def _input_files(cfg) -> list[tuple[str, Path]]:
     """(what it is, path) of each file the config reads: camera files and the calibration."""
     files = [(f"the file of cameras[{i}] ({c.name})", cfg.resolve_path(c.path))
@@ -160,6 +173,10 @@ def main(args) -> int:
                 raise ConfigError(f"--out {out}: is {what} (it would be overwritten by the recording)")
     else:
         folder = cfg.resolve_path(cfg.recording.dir)
+        # (load_config checks recording.dir only when the daemon records: recording.enabled)
+        if (why := write_problem(folder)) is not None:
+            raise _key_problem(cfg, ("recording", "dir"), f"cannot make or write folder {folder}: {why} "
+                                                         "(mocapd record writes there without -o)")
         out = folder / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"
     with _Stop() as st:
         s = record(cfg, out, cameras=args.camera, duration_s=args.duration, max_frames=args.frames,

@@ -163,3 +163,16 @@ def test_the_output_may_not_be_a_file_the_config_reads(tmp_path, capsys, which):
     err = capsys.readouterr().err
     assert ("cameras[0] (v)" if which == "camera" else "rig calibration") in err
     assert target.read_bytes() == before
+
+
+@pytest.mark.parametrize("where", ["under_a_file", "a_file"])
+def test_a_recording_dir_it_cannot_write_is_named_by_its_config_line(tmp_path, capsys, where):
+    """Without -o the take goes to recording.dir, which load_config checks only when the daemon
+    records: an unwritable one was "cannot create recording ...: [Errno 17] File exists"."""
+    (tmp_path / "file").write_text("")
+    d = "file/sub" if where == "under_a_file" else "file"
+    cfg = write_config(tmp_path, f'\n[recording]\ndir = "{d}"\n')
+    assert cli_main(["record", "-c", str(cfg), "--frames", "2"]) == 2
+    err = capsys.readouterr().err
+    line = cfg.read_text().splitlines().index(f'dir = "{d}"') + 1
+    assert f"{cfg}:{line}: recording.dir: cannot make or write folder" in err and "without -o" in err
