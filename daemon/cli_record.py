@@ -20,7 +20,7 @@ from datetime import datetime
 from pathlib import Path
 
 from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.writable import same_file
+from mocapd.daemon.writable import same_file, write_problem
 
 log = logging.getLogger("mocapd.record")
 
@@ -47,10 +47,12 @@ def _calibration(cfg) -> dict:
 
 
 class _Stop:
-    """Signal capture: handlers only set a flag; a second SIGINT exits at once."""
+    """Signal capture: handlers only set a flag; a second SIGINT exits at once.
+    ``doing``: what the stop does, for the log line (also used by ``mocapd replay``)."""
 
-    def __init__(self):
+    def __init__(self, doing: str = "closing the recording", logger: logging.Logger = log):
         self.event = threading.Event()
+        self.doing, self.log = doing, logger
         self._old: dict = {}
 
     def __enter__(self):
@@ -62,7 +64,7 @@ class _Stop:
     def _handle(self, signum, frame):
         if self.event.is_set() and signum == signal.SIGINT:
             raise KeyboardInterrupt
-        log.info("%s: stopping, closing the recording", signal.Signals(signum).name)
+        self.log.info("%s: stopping, %s", signal.Signals(signum).name, self.doing)
         self.event.set()
 
     def __exit__(self, *exc):
@@ -134,6 +136,28 @@ def record(cfg, out: Path, *, cameras: list[str] | None = None, duration_s: floa
             s.close()
 
 
+def _key_problem(cfg, loc: tuple, msg: str) -> ConfigError:
+    """A ConfigError naming file:line: key, as load_config reports its own problems."""
+    from mocapd.daemon.config import _Problems
+
+    try:
+        text = Path(cfg.source).read_text(encoding="utf-8") if cfg.source else None
+    except (OSError, UnicodeDecodeError):
+        text = None
+    probs = _Problems(cfg.source or "<config>", text)
+    probs.add(loc, msg)
+    return ConfigError(f"{probs.file}: 1 problem(s) in config", probs.items)
+
+
+def _input_files(cfg) -> list[tuple[str, Path]]:
+    """(what it is, path) of each file the config reads: camera files and the calibration."""
+    files = [(f"the file of cameras[{i}] ({c.name})", cfg.resolve_path(c.path))
+             for i, c in enumerate(cfg.cameras) if c.path]
+    if cfg.rig.calibration:
+        files.append(("the rig calibration", cfg.resolve_path(cfg.rig.calibration)))
+    return files
+
+
 def main(args) -> int:
     from mocapd.daemon.config import load_config
 
@@ -142,8 +166,17 @@ def main(args) -> int:
         out = Path(args.out)
         if same_file(out, args.config):
             raise ConfigError(f"--out {out}: is the config file (it would be overwritten by the recording)")
+        # a camera's file or the rig calibration: read while the recording replaced it (the
+        # cameras are opened before the file is created, so the input was lost)
+        for what, path in _input_files(cfg):
+            if same_file(out, path):
+                raise ConfigError(f"--out {out}: is {what} (it would be overwritten by the recording)")
     else:
         folder = cfg.resolve_path(cfg.recording.dir)
+        # (load_config checks recording.dir only when the daemon records: recording.enabled)
+        if (why := write_problem(folder)) is not None:
+            raise _key_problem(cfg, ("recording", "dir"), f"cannot make or write folder {folder}: {why} "
+                                                         "(mocapd record writes there without -o)")
         out = folder / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"
     with _Stop() as st:
         s = record(cfg, out, cameras=args.camera, duration_s=args.duration, max_frames=args.frames,

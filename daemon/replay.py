@@ -108,7 +108,10 @@ def replay_config(inputs: list[str | Path], base: Config | None = None, *, realt
     d["recording"] = {**d["recording"], "enabled": False}
     if not outputs:
         d["outputs"] = []
-    if len(paths) == 1 and paths[0].suffix == ".mcap":
+    if len(paths) == 1 and paths[0].suffix.lower() == ".mcap":
+        if names:
+            raise ConfigError("--names: for video inputs; an MCAP's cameras keep the names they were "
+                              f"recorded under ({paths[0]})")
         cams = mcap_cameras(paths[0])
         d["cameras"] = [{"name": n, "kind": "mcap", "path": str(paths[0]), "topic": f"/{n}/image",
                          "realtime": realtime} for n in cams]
@@ -116,9 +119,19 @@ def replay_config(inputs: list[str | Path], base: Config | None = None, *, realt
         bad = [p for p in paths if p.suffix.lower() not in VIDEO_SUFFIXES]
         if bad:
             raise ConfigError(f"{bad[0]}: not a video file (or give exactly one .mcap)")
+        if names is not None and len(names) != len(paths):
+            raise ConfigError(f"--names: {len(names)} name(s) for {len(paths)} inputs (one per input)")
+        for n in names or ():
+            if not n.strip() or "/" in n:
+                raise ConfigError(f"--names: {n!r} cannot name a camera (not empty, no '/': its recorded "
+                                  "topics are /<name>/image)")
         ns = names or [p.stem for p in paths]
-        if len(ns) != len(paths) or len(set(ns)) != len(ns):
-            raise ConfigError("--names: one unique name per input")
+        for i, n in enumerate(ns):
+            if n in ns[:i]:
+                if names:
+                    raise ConfigError(f"--names: {n!r} twice (one unique name per input)")
+                raise ConfigError(f"{paths[ns.index(n)]} and {paths[i]}: the same name {n!r} (a camera is "
+                                  "named by its file's stem): give --names, one per input")
         d["cameras"] = [{"name": n, "kind": "video", "path": str(p), "realtime": realtime,
                          "read_timeout_s": 5.0} for n, p in zip(ns, paths, strict=True)]
     d["rig"] = {**d["rig"], "calibration": None}
@@ -340,13 +353,15 @@ def check_inputs(cfg: Config, components: Components) -> None:
 
 def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = None,
                out_recording: str | Path | None = None, max_frames: int | None = None,
-               components: Components | None = None, preview=None, on_result=None) -> ReplayRun:
+               components: Components | None = None, preview=None, on_result=None,
+               stop: threading.Event | None = None) -> ReplayRun:
     """Run ``cfg``'s (file) cameras through the pipeline to their end (or ``max_frames``
     frame sets); collect every result.
 
     Raises MocapError when an input cannot be opened or decoded (before anything else
     starts, or as soon as the pipeline finds it); a file that stops decoding part way
-    is replayed as far as it goes and named in ``ReplayRun.extra["incomplete"]``."""
+    is replayed as far as it goes and named in ``ReplayRun.extra["incomplete"]``. ``stop``
+    set (a signal) or a KeyboardInterrupt ends it early with what was processed."""
     if max_frames is not None and max_frames < 1:
         raise ConfigError(f"--max-frames {max_frames}: at least 1")
     comp = components or default_components()
@@ -380,6 +395,8 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     try:
         while not pipe.wait_done(0.2):
             if enough.is_set() or pipe.source_errors:
+                break
+            if stop is not None and stop.is_set():
                 break
     except KeyboardInterrupt:
         log.warning("interrupted: writing what was processed")
@@ -500,11 +517,14 @@ def main(args) -> int:
         path = base.resolve_path(base.rig.calibration)
         log.info("replay: calibration from the config's [rig] calibration: %s", path)
         calib = load_calibration_any(path)
+    from mocapd.daemon.cli_record import _Stop
     from mocapd.daemon.preview import serve_for_cli
 
-    with serve_for_cli(cfg.preview, enabled=args.preview) as preview:
+    # SIGTERM (timeout, a job runner) as Ctrl-C: stop, write what was processed (it killed
+    # the replay outright: no POSES.npz, the recording cut off); a second Ctrl-C exits at once
+    with _Stop("writing what was processed", log) as st, serve_for_cli(cfg.preview, enabled=args.preview) as preview:
         run = run_replay(cfg, fast=not args.realtime, calibration=calib, out_recording=args.out_recording,
-                         max_frames=args.max_frames, preview=preview)
+                         max_frames=args.max_frames, preview=preview, stop=st.event)
     if not run.results:
         raise MocapError("no frame was processed (is the input readable?)")
     save_npz_deterministic(args.out_poses, results_to_arrays(run.results, run.cameras))

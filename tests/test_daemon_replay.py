@@ -14,7 +14,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from camera_fakes import cut_mp4, noisy_video  # noqa: E402
 from daemon_fakes import FakeRig, FakeSink, calibration_for, make_components  # noqa: E402
 
-from mocapd.daemon.errors import ConfigError  # noqa: E402
+from mocapd.daemon.errors import ConfigError, MocapError  # noqa: E402
 from mocapd.daemon.replay import (  # noqa: E402
     replay_config,
     results_to_arrays,
@@ -738,3 +738,92 @@ def test_replay_loops_a_rig_as_sync_timelines_does(tmp_path):
     last = run.results[-1].timestamp_ns  # (the first 20 frame sets)
     assert replayed == {n: [t for t in alone[n] if t <= last] for n in "ab"}
     assert replayed["b"][8] == 1_000_000_000 and len(replayed["a"]) == 20
+
+
+_ENDLESS_REPLAY = """
+import sys
+sys.path[:0] = [{tests!r}, {root!r}]
+from daemon_fakes import FakeRig, FakeSink, make_components
+from mocapd.daemon import cli, replay
+replay.default_components = lambda: make_components(FakeRig(fps=30, file_time=True), [FakeSink()])
+print("starting", flush=True)
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_a_signal_stops_a_replay_and_keeps_what_was_processed(tmp_path, sig):
+    """SIGTERM (``timeout``, a job runner, systemd) killed ``mocapd replay`` outright: no
+    POSES.npz, the recording cut off; Ctrl-C wrote both. Either now writes what was processed."""
+    import signal
+    import time
+
+    vid = _videos(tmp_path, 1)[0]
+    out = tmp_path / "p.npz"
+    script = tmp_path / "run.py"
+    script.write_text(_ENDLESS_REPLAY.format(tests=str(Path(__file__).parent), root=str(Path(__file__).parent.parent)))
+    proc = subprocess.Popen([sys.executable, str(script), "replay", str(vid), "--realtime", "--no-outputs",
+                             "--out-poses", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "starting"
+        time.sleep(3.0)
+        proc.send_signal(getattr(signal, sig))
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "Traceback" not in stderr and f"poses: {out}" in stdout
+    assert len(np.load(out)["timestamps_ns"]) > 3
+
+
+def test_replay_names_its_cameras_or_says_why_it_cannot(tmp_path):
+    """Two views in their own folders with one file name (cam1/video.mp4, cam2/video.mp4) were
+    refused with "--names: one unique name per input" though no --names was given; --names
+    with an MCAP was ignored without a word."""
+    a, b = tmp_path / "cam1" / "video.mp4", tmp_path / "cam2" / "video.mp4"
+    for p in (a, b):
+        p.parent.mkdir()
+        p.write_bytes(b"")
+    with pytest.raises(ConfigError, match=r"same name 'video'.*give --names") as e:
+        replay_config([a, b])
+    assert str(a) in str(e.value) and str(b) in str(e.value)
+    assert [c.name for c in replay_config([a, b], names=["cam1", "cam2"]).cameras] == ["cam1", "cam2"]
+    with pytest.raises(ConfigError, match=r"--names: 1 name\(s\) for 2 inputs"):
+        replay_config([a, b], names=["cam1"])
+    with pytest.raises(ConfigError, match="--names: 'x' twice"):
+        replay_config([a, b], names=["x", "x"])
+    with pytest.raises(ConfigError, match="--names: '' cannot name a camera"):
+        replay_config([a, b], names=["x", ""])          # --names "x,"
+    rec = tmp_path / "take.MCAP"
+    rec.write_bytes(b"")
+    with pytest.raises(MocapError, match="not an MCAP file|cannot read the recording"):
+        replay_config([rec])                      # read as the recording it is, whatever the case
+    with pytest.raises(ConfigError, match="--names: .*MCAP"):
+        replay_config([rec], names=["x"])
+
+
+def test_replay_preview_on_a_taken_port_is_a_clear_error_before_the_replay(tmp_path, capsys, monkeypatch):
+    """``mocapd replay --preview`` with the page's port taken (a running daemon's page) ended
+    in an OSError traceback."""
+    import socket
+
+    from mocapd.daemon import cli
+    from mocapd.daemon import replay as replay_mod
+
+    started = []
+    monkeypatch.setattr(replay_mod, "run_replay", lambda *a, **k: started.append(1))
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen()
+    port = busy.getsockname()[1]
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"[preview]\nport = {port}\n")
+    try:
+        rc = cli.main(["replay", str(_videos(tmp_path, 1)[0]), "-c", str(cfg), "--preview",
+                       "--out-poses", str(tmp_path / "p.npz")])
+    finally:
+        busy.close()
+    err = capsys.readouterr().err
+    assert rc == 2 and f"127.0.0.1:{port}" in err and "[preview] port" in err and "Traceback" not in err
+    assert not started
