@@ -183,7 +183,7 @@ def _check_outputs(args, src: Path) -> tuple[Path, Path | None]:
     from mocapd.daemon.writable import same_file, write_problem
 
     out = Path(args.out).expanduser()
-    if out.suffix.lower() != ".npz":
+    if out.suffix != ".npz":  # (as numpy: case-sensitive)
         out = out.with_name(out.name + ".npz")
     paths = [("--out", args.out, out)]
     if args.overlay:
