@@ -31,6 +31,8 @@ from scipy.sparse import lil_matrix
 
 from mocapd.calibration.camera import CameraModel
 from mocapd.calibration.intrinsics import (
+    IMAGE_SUFFIXES,
+    VIDEO_SUFFIXES,
     Board,
     BoardDetection,
     CalibrationError,
@@ -143,7 +145,11 @@ def detect_views(board: Board, sources: Mapping[str, Sequence[str | Path]], prog
     for cam, srcs in sources.items():
         files = [Path(s) for s in srcs]
         if len(files) == 1 and files[0].is_dir():
-            files = sorted(files[0].iterdir())
+            # images and videos only, as iter_images takes a folder: another file (.DS_Store,
+            # notes.txt) would take a frame's slot and pair every later image with the others'
+            # next frame
+            files = sorted(q for q in files[0].iterdir()
+                           if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES)
         dets: dict[object, BoardDetection] = {}
         items = list(enumerate(files))
         for i, f in _progress(items, len(items), f"detecting board ({cam})", progress):

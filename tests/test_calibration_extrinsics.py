@@ -193,3 +193,21 @@ def test_cli_extrinsics_refuses_bad_out_and_sources(tmp_path, capsys):
         assert main(base + argv) == 2
         assert match in capsys.readouterr().err
     assert qca.read_text() == "<calibration/>\n"
+
+
+def test_cli_extrinsics_folder_with_a_stray_file_keeps_frames_in_step(tmp_path):
+    """A non-image file in one camera's folder (.DS_Store sorts first) took frame 0's slot:
+    every later image of that camera was paired with the others' next frame (poses ~1 m off)."""
+    from mocapd.daemon.cli import main
+
+    cams, args, intr = rendered_rig(tmp_path, "charuco", (6, 4))
+    (tmp_path / "c1" / ".DS_Store").write_bytes(b"\0\1")
+    (tmp_path / "c1" / "00_notes.txt").write_text("board on the table\n")
+    out = tmp_path / "rig.toml"
+    rc = main(["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", "charuco",
+               "--corners", "6x4", "--square-mm", "50", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    got = load_calibration(out)
+    for n, (mm, deg) in relative_errors(cams, got).items():
+        assert mm < 15 and deg < 0.5, (n, mm, deg)
+
