@@ -243,6 +243,14 @@ def _extrinsics(args) -> int:
     dets = detect_views(board, sources, progress=not args.no_progress, every_s=args.every_s)
     for n, d in dets.items():
         log.info("%s: board in %d views", n, len(d))
+    blind = [n for n, d in dets.items() if not d]
+    if blind:  # (it was left out of --out without a word)
+        from mocapd.calibration.intrinsics import CalibrationError
+
+        c, r = board.corners
+        raise CalibrationError("; ".join(f"--camera {n}: the board ({board.kind}, {c}x{r} inner corners) was not "
+                                         f"found in {', '.join(sources[n])}" for n in blind)
+                               + ": check --board and --corners (or give the others alone, with --only-given)")
     res = calibrate_extrinsics(board, {n: intr[n] for n in sources}, dets,
                                refine_intrinsics=args.refine_intrinsics)
     cams = {n: res.cameras[n] for n in intr if n in res.cameras}

@@ -211,3 +211,20 @@ def test_cli_extrinsics_folder_with_a_stray_file_keeps_frames_in_step(tmp_path):
     for n, (mm, deg) in relative_errors(cams, got).items():
         assert mm < 15 and deg < 0.5, (n, mm, deg)
 
+
+def test_cli_extrinsics_names_a_camera_that_never_saw_the_board(tmp_path, capsys):
+    """A camera given with --camera whose images show no board was left out of --out without
+    a word (the file then lacked a camera the user had asked for)."""
+    from mocapd.daemon.cli import main
+
+    cams, args, intr = rendered_rig(tmp_path, "charuco", (6, 4))
+    for f in (tmp_path / "c2").iterdir():
+        cv2.imwrite(str(f), np.full((480, 640), 128, np.uint8))
+    out = tmp_path / "rig.toml"
+    rc = main(["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", "charuco",
+               "--corners", "6x4", "--square-mm", "50", "--out", str(out), "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "--camera c2" in err and "board" in err and str(tmp_path / "c2") in err
+    assert "c0" not in err.split("error:")[-1]
+    assert not out.exists()
