@@ -173,6 +173,33 @@ def _camera_model(args, name: str, size_wh):
         raise ConfigError(f"{args.camera_calib}: {e}") from e
 
 
+def _output_paths(args, src: Path) -> tuple[Path, Path | None]:
+    """``--out`` as it will be written (``.npz`` appended where numpy would append it; a
+    folder refused) and ``--overlay``; neither may name the input (the overlay writer truncated
+    the video being read) nor each other. Raises MocapError naming the option."""
+    from mocapd.daemon.errors import MocapError
+    from mocapd.daemon.writable import same_file
+
+    out = Path(args.out).expanduser()
+    if out.is_dir():
+        raise MocapError(f"--out {args.out}: is a folder; give a file name such as {out / 'kp.npz'}")
+    if out.suffix.lower() != ".npz":
+        out = out.with_name(out.name + ".npz")
+        if out.is_dir():
+            raise MocapError(f"--out {args.out}: {out} is a folder")
+    if same_file(out, src):
+        raise MocapError(f"--out {args.out}: is the input; give the keypoints another file name")
+    if not args.overlay:
+        return out, None
+    overlay = Path(args.overlay).expanduser()
+    for what, other in (("the input", src), ("the --out file", out)):
+        if same_file(overlay, other):
+            raise MocapError(f"--overlay {args.overlay}: is {what}; give the overlay video another file name")
+    if overlay.is_dir():
+        raise MocapError(f"--overlay {args.overlay}: is a folder; give a file name such as {overlay / 'kp.mp4'}")
+    return out, overlay
+
+
 def main(args) -> int:
     import cv2
 
@@ -185,6 +212,7 @@ def main(args) -> int:
     if not src.exists():
         log.error("input %s does not exist", src)
         return 2
+    out, overlay = _output_paths(args, src)  # before the model loads: a bad one costs no work
     cfg = ModelConfig(
         path=args.model,
         intra_op_threads=args.threads,
@@ -237,9 +265,9 @@ def main(args) -> int:
             rows["rel_depth"].append(np.where(miss, np.nan, kp.rel_depth))
         if args.overlay:
             if writer is None:
-                Path(args.overlay).parent.mkdir(parents=True, exist_ok=True)
+                overlay.parent.mkdir(parents=True, exist_ok=True)
                 writer = cv2.VideoWriter(
-                    str(args.overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
+                    str(overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
                 )
                 if not writer.isOpened():
                     log.error("cannot write overlay video %s", args.overlay)
@@ -253,7 +281,6 @@ def main(args) -> int:
     if T == 0:
         log.error("no frames read from %s", src)
         return 2
-    out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(
         out,

@@ -1001,3 +1001,46 @@ def test_a_detector_model_with_another_anchor_count_is_a_model_error(tmp_path):
     onnx.save(m, str(tmp_path / "det100.onnx"))
     with pytest.raises(ModelError, match=r"det100\.onnx: 100 boxes, anchors give 2254"):
         BlazePoseDetector(tmp_path / "det100.onnx", {})
+
+
+def test_keypoints_verb_never_writes_the_overlay_over_its_input(tmp_path, monkeypatch, capfd):
+    """``--overlay`` naming the input video replaced the video with the overlay (the input
+    was read while the writer truncated it)."""
+    import cv2
+
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
+    monkeypatch.setattr(_ScriptedDetector, "script", ["body"] * 4)
+    video = tmp_path / "cam01.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (64, 48))
+    if not w.isOpened():
+        pytest.skip("this OpenCV cannot write MJPG")
+    for i in range(4):
+        w.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    w.release()
+    before = video.read_bytes()
+    out = tmp_path / "k.npz"
+    assert main(["keypoints", str(video), "--out", str(out), "--overlay", str(video)]) == 2
+    assert f"--overlay {video}: is the input" in capfd.readouterr().err
+    assert video.read_bytes() == before and not out.exists()
+
+
+def test_keypoints_verb_names_the_file_it_wrote(tmp_path, monkeypatch, capfd):
+    """numpy appends .npz to an --out without it: the summary named ``k`` (or ``calib.toml``)
+    where ``k.npz`` (``calib.toml.npz``) was written; an --out that is a folder became
+    ``folder.npz`` beside it."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
+    monkeypatch.setattr(_ScriptedDetector, "script", ["body"] * 2)
+    imgs = _image_folder(tmp_path, 2)
+    assert main(["keypoints", str(imgs), "--out", str(tmp_path / "k")]) == 0
+    assert f"wrote {tmp_path / 'k.npz'}" in capfd.readouterr().out
+    assert (tmp_path / "k.npz").is_file() and not (tmp_path / "k").exists()
+    (tmp_path / "res").mkdir()
+    assert main(["keypoints", str(imgs), "--out", str(tmp_path / "res")]) == 2
+    assert f"--out {tmp_path / 'res'}: is a folder" in capfd.readouterr().err
+    assert not (tmp_path / "res.npz").exists()
