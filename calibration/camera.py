@@ -69,6 +69,10 @@ class CameraModel:
                 out.append(f"{key} must be finite, got {v}")
         if not out and not np.all(np.isfinite(K)):
             out.append(f"matrix must be finite, got {K.tolist()}")
+        elif not out and (max(abs(K[1, 0]), abs(K[2, 0]), abs(K[2, 1])) > 1e-9 * K[0, 0] or abs(K[2, 2] - 1) > 1e-9):
+            # (a transposed K, numpy's K.T, had its principal point read as (0, 0); OpenCV's
+            # projection ignores the rest, the projection matrix P = K [R | t] does not)
+            out.append(f"matrix must be [[fx, skew, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
         if not np.all(np.isfinite(self.dist)):
             out.append(f"distortions must be finite, got {[float(v) for v in self.dist]}")
         if not (self.size_wh[0] > 0 and self.size_wh[1] > 0):

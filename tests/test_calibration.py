@@ -753,3 +753,22 @@ def test_a_file_rotation_that_is_no_rotation_is_refused(tmp_path):
         else:
             with pytest.raises(ConfigError, match=r"\[cam01\]: camera 'cam01': rotation is a reflection"):
                 calibration_from_dict(d)
+
+
+def test_a_camera_matrix_of_another_layout_is_refused_naming_the_camera(tmp_path):
+    """A transposed K ([[fx, 0, 0], [0, fy, 0], [cx, cy, 1]], numpy's K.T) loaded with the
+    principal point at (0, 0); a bottom row other than [0, 0, 1] or a K[1, 0] was ignored by
+    OpenCV's projection but used by the projection matrix P = K [R | t] (triangulation)."""
+    text = dumps_toml(ring_rig(1))
+    row0, row1 = "[ 1600.0, 0.0, 532.7 ]", "[ 0.0, 1601.6, 964.1 ]"
+    good = f"matrix = [ {row0}, {row1}, [ 0.0, 0.0, 1.0 ] ]"
+    assert good in text
+    for bad in ("matrix = [ [ 1600.0, 0.0, 0.0 ], [ 0.0, 1601.6, 0.0 ], [ 532.7, 964.1, 1.0 ] ]",
+                f"matrix = [ {row0}, {row1}, [ 0.0, 0.0, 2.0 ] ]",
+                f"matrix = [ {row0}, [ 3.0, 1601.6, 964.1 ], [ 0.0, 0.0, 1.0 ] ]"):
+        p = tmp_path / "k.toml"
+        p.write_text(text.replace(good, bad, 1))
+        with pytest.raises(ConfigError, match=r"k\.toml: \[cam_0\]: camera 'cam01': matrix must be "
+                                              r"\[\[fx, skew, cx\], \[0, fy, cy\], \[0, 0, 1\]\]"):
+            load_calibration(p)
+
