@@ -261,6 +261,10 @@ def _camera_from_table(key: str, table: Mapping, source: str) -> CameraModel:
         size = table.get("size")
         if size is None:  # no size: assume the principal point is central
             size = (2 * K[0, 2] + 1, 2 * K[1, 2] + 1)
+        elif not (isinstance(size, list) and len(size) == 2
+                  and all(isinstance(v, int | float) and not isinstance(v, bool) for v in size)):
+            # (an image's shape [h, w, 3] was read as w = h; a string by its characters)
+            raise ConfigError(f"{where}: camera {name!r}: size must be [width, height] in pixels, got {size!r}")
         w, h = float(size[0]), float(size[1])
         if not (np.isfinite(w) and np.isfinite(h)):  # (inf: round()'s OverflowError escaped)
             raise ConfigError(f"{where}: camera {name!r}: size must be finite, got {[w, h]}")

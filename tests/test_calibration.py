@@ -772,3 +772,15 @@ def test_a_camera_matrix_of_another_layout_is_refused_naming_the_camera(tmp_path
                                               r"\[\[fx, skew, cx\], \[0, fy, cy\], \[0, 0, 1\]\]"):
             load_calibration(p)
 
+
+def test_a_size_that_is_not_width_and_height_is_refused_naming_the_camera(tmp_path):
+    """size = [1080, 1920, 3] (an image's shape) loaded as 1080x1920 whatever its order;
+    "1080x1920" said "size must be positive, got [1, 0]" (its characters), [1080] "list index
+    out of range"."""
+    text = dumps_toml(ring_rig(1))
+    for bad in ("[ 1080, 1920, 3 ]", '"1080x1920"', "[ 1080 ]", "1080"):
+        p = tmp_path / "s.toml"
+        p.write_text(text.replace("[ 1080, 1920 ]", bad, 1))
+        with pytest.raises(ConfigError, match=r"s\.toml: \[cam_0\]: camera 'cam01': size must be "
+                                              r"\[width, height\] in pixels, got "):
+            load_calibration(p)
