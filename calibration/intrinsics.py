@@ -354,10 +354,17 @@ def calibrate_from_detections(board: Board, detections: list[BoardDetection], na
     """Calibrate one camera from board detections; drops views with outlying RMS (see module doc)."""
     if not detections:
         raise CalibrationError("the board was not found in any view")
-    sizes = {d.size_wh for d in detections}
-    if len(sizes) != 1:
-        raise CalibrationError(f"views of one camera must share one size, got {sorted(sizes)}")
-    size = sizes.pop()
+    by_size: dict[tuple[int, int], list[str]] = {}
+    for d in detections:
+        by_size.setdefault(tuple(d.size_wh), []).append(d.source)
+    if len(by_size) != 1:  # which views are the odd ones, not only their sizes
+        def some(names: list[str]) -> str:
+            return ", ".join(names[:4]) + (f", ... ({len(names) - 4} more)" if len(names) > 4 else "")
+
+        raise CalibrationError("views of one camera must share one size, got " + "; ".join(
+            f"{w}x{h}: {len(v)} view{'s' if len(v) > 1 else ''} ({some(v)})"
+            for (w, h), v in sorted(by_size.items(), key=lambda kv: len(kv[1]))))
+    size = next(iter(by_size))
     rejected: list[tuple[str, str]] = []
     dets = list(detections)
     if len(dets) > max_views:  # evenly spread over the sequence

@@ -629,3 +629,14 @@ def test_cli_refuses_bad_cameras_out_folders_and_values(tmp_path, capsys):
     rc, _, err = _cli(capsys, "calibrate", "board", "--square-mm", "inf", "--out", tmp_path / "b.png")
     assert rc == 2 and "argument --square-mm: must be a number > 0, got 'inf'" in err, err
     assert _cli(capsys, "calibrate")[0] == 2  # no command: usage, not success
+
+
+def test_views_of_different_sizes_are_named():
+    """The error gave the sizes only: which of a folder's images was the odd one was left to find."""
+    board = Board("checkerboard", (7, 5), 0.04)
+    _, dets = _board_detections(board, 5, 0.1)
+    dets[2].size_wh = (640, 480)
+    with pytest.raises(CalibrationError, match=r"640x480: 1 view \(v2\)") as e:
+        calibrate_from_detections(board, dets)
+    w, h = dets[0].size_wh
+    assert f"{w}x{h}: 4 views (v0, v1, v3, v4)" in str(e.value)
