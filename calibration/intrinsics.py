@@ -410,6 +410,11 @@ def calibrate_intrinsics(sources: Sequence[str | Path], board: Board, name: str 
     if not dets and not missed:
         raise CalibrationError(f"no readable image or video frame in {', '.join(map(str, sources))}")
     log.info("board found in %d of %d views", len(dets), len(dets) + len(missed))
+    if not dets:
+        c, r = board.corners
+        raise CalibrationError(f"the {board.kind} with {c}x{r} inner corners was not found in any of the "
+                               f"{len(missed)} views of {', '.join(map(str, sources))}: check --board and "
+                               "--corners (inner corners, COLSxROWS; a ChArUco board has one square more each way)")
     res = calibrate_from_detections(board, dets, name=name, k3=k3, **kw)
     res.rejected = [(m, "no board") for m in missed] + res.rejected
     if png is not None:

@@ -222,3 +222,18 @@ def test_board_checks_its_own_values():
     assert Board("charuco", (10, 9), 0.04, dictionary="DICT_4X4_100").charuco_board() is not None
     with pytest.raises(CalibrationError, match="--every-s"):
         next(iter_images(["x.png"], every_s=float("nan")))
+
+
+def test_a_board_found_nowhere_names_the_board_and_the_views(tmp_path):
+    """Wrong --corners: "the board was not found in any view", naming neither the board that
+    was looked for nor how many views were searched."""
+    board = Board("checkerboard", (7, 5), 0.04)
+    cam = CameraModel("c", [[700.0, 0, 399.5], [0, 700, 299.5], [0, 0, 1]], np.zeros(5), (800, 600))
+    img = board.render_view(cam, np.eye(3), [-0.12, -0.08, 0.6], px_per_square=60)
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / f"v{i}.png"), img)
+    assert detect_board(board, img) is not None  # (the right --corners find it)
+    wrong = Board("checkerboard", (6, 5), 0.04)
+    with pytest.raises(CalibrationError, match=r"checkerboard with 6x5 inner corners was not found in any "
+                                               r"of the 2 views .*--corners"):
+        calibrate_intrinsics([tmp_path], wrong, progress=False)
