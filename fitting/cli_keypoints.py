@@ -279,7 +279,12 @@ def main(args) -> int:
         writer.release()
     T = len(rows["timestamps_ns"])
     if T == 0:
-        log.error("no frames read from %s", src)
+        from mocapd.drivers.cameras.cv2_capture import VIDEO_SUFFIXES
+
+        videos = sorted(p.name for p in src.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES) if src.is_dir() else []
+        hint = f": a folder of videos ({', '.join(videos)}), not of images; give one video file as the input" \
+            if videos else ""
+        log.error("no frames read from %s%s", src, hint)
         return 2
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(

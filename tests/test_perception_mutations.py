@@ -1044,3 +1044,18 @@ def test_keypoints_verb_names_the_file_it_wrote(tmp_path, monkeypatch, capfd):
     assert main(["keypoints", str(imgs), "--out", str(tmp_path / "res")]) == 2
     assert f"--out {tmp_path / 'res'}: is a folder" in capfd.readouterr().err
     assert not (tmp_path / "res.npz").exists()
+
+
+def test_keypoints_verb_on_a_folder_of_videos_says_to_give_the_video(tmp_path, monkeypatch, capfd):
+    """A folder holding the videos (not frames) said only "no frames read from videos"."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
+    (tmp_path / "videos").mkdir()
+    for n in ("cam01.mp4", "cam02.mp4"):
+        (tmp_path / "videos" / n).write_bytes(b"\0" * 16)
+    assert main(["keypoints", str(tmp_path / "videos"), "--out", str(tmp_path / "k.npz")]) == 2
+    err = capfd.readouterr().err
+    assert f"no frames read from {tmp_path / 'videos'}" in err and "cam01.mp4, cam02.mp4" in err
+    assert "give one video file as the input" in err
