@@ -17,7 +17,7 @@ Methods (``method=``):
   onto the 2D keypoints (``n_k × (T + W_k) = 0``, confidence-weighted).
 * ``"rel_depth"`` (default): relative depth along the rays.  ``depth_unit = "pixels"``
   (BlazePose's z: hip-relative depth in the image's x scale, so the metric
-  offset is ``z_px Z / f``) makes every keypoint ``X_k = n_k Z (1 + z_k / f)``,
+  offset is ``z_px Z / fx``) makes every keypoint ``X_k = n_k Z (1 + z_k / f)``,
   linear in the root depth ``Z``; ``"metres"`` / ``"bone"`` (a heatmap model's
   relative depth, metric or in units of the reference-bone sum) gives Iqbal's
   quadratic ``|Z p + q|² = L²`` per bone, whose larger root is taken and the
@@ -231,7 +231,7 @@ def lift(
         T = solve_root_translation(n, W, w, root_depth_m)
         X = T + W
     elif method == "rel_depth":
-        f = 0.5 * (camera.K[0, 0] + camera.K[1, 1])
+        f = camera.K[0, 0]  # the z is in the image's x scale: fx (a mean with fy was off where fy != fx)
         rd = np.asarray(kp.rel_depth, np.float64)
         nh = np.concatenate([n, np.ones((26, 1))], axis=1)
         if depth_unit == "pixels":

@@ -460,3 +460,19 @@ def test_a_detection_past_the_tilt_limit_is_turned_upright():
     # lying (90 deg) is kept; 180 turns the guard off
     assert _upright(Roi(0, 0, 1, np.radians(95.0)), 120.0).rotation == np.radians(95.0)
     assert _upright(Roi(0, 0, 1, np.pi), 180.0).rotation == np.pi
+
+
+def test_lift_relative_depth_pixels_with_non_square_pixels():
+    """BlazePose's z is in the image's x scale: the metric offset is z_px Z / fx. The mean of
+    fx and fy was used, so a camera with fy != fx (a resize of one side, an anamorphic lens)
+    got every depth offset, and the root depth the bones gave, off by (fx + fy) / 2 fx."""
+    cam0, Xc, _, conf = _body_and_camera(seed=3)
+    K = cam0.K.copy()
+    K[1, 1] *= 1.3
+    cam = cam0.with_intrinsics(K=K)
+    uv = cam.project_cam(Xc)
+    Z = Xc[19, 2]
+    z_px = K[0, 0] * (Xc[:, 2] / Z - 1.0)
+    k3 = lift(Keypoints2p5D("c", 0, uv, z_px, conf), cam, scale_m=1.70, method="rel_depth", depth_unit="pixels")
+    ok = conf > 0
+    assert k3.xyz_m[ok] == pytest.approx(Xc[ok], abs=1e-9)
