@@ -174,27 +174,30 @@ def _camera_model(args, name: str, size_wh):
 
 
 def _check_outputs(args, src: Path) -> tuple[Path, Path | None]:
-    """The paths --out (``.npz`` appended when missing, as numpy does) and --overlay write,
-    checked before any frame is processed: their folders are made and must take a new file,
-    and neither may be the input, the calibration or the other. Raises MocapError naming
-    the option (a bad --out was a traceback after every frame; --overlay naming the input
-    overwrote the video being read)."""
+    """The paths --out (``.npz`` appended where numpy would append it) and --overlay write,
+    checked before the model loads and any frame is processed: not a folder, their folders
+    made and taking a new file, and neither the input, the calibration or the other. Raises
+    MocapError naming the option (a bad --out was a traceback after every frame; --overlay
+    naming the input truncated the video being read; --out without .npz printed a name
+    numpy had not written, and a folder became ``folder.npz`` beside it)."""
     from mocapd.daemon.errors import MocapError
     from mocapd.daemon.writable import same_file, write_problem
 
     out = Path(args.out).expanduser()
+    if out.is_dir():
+        raise MocapError(f"--out {args.out}: is a folder; give a file name such as {out / 'kp.npz'}")
     if out.suffix != ".npz":  # (as numpy: case-sensitive)
         out = out.with_name(out.name + ".npz")
-    paths = [("--out", args.out, out)]
+    paths = [("--out", args.out, out, "kp.npz")]
     if args.overlay:
-        paths.append(("--overlay", args.overlay, Path(args.overlay).expanduser()))
-    for option, given, p in paths:
-        if p.is_dir():
-            raise MocapError(f"{option} {given}: is a folder, not a file")
+        paths.append(("--overlay", args.overlay, Path(args.overlay).expanduser(), "kp.mp4"))
+    for option, given, path, example in paths:
+        if path.is_dir():
+            raise MocapError(f"{option} {given}: {path} is a folder; give a file name such as {path / example}")
         for what, other in (("the input", src), ("the calibration", args.camera_calib)):
-            if same_file(p, other):
-                raise MocapError(f"{option} {given}: is {what} (it would be overwritten)")
-        if (why := write_problem(p.parent)) is not None:
+            if same_file(path, other):
+                raise MocapError(f"{option} {given}: is {what}; give it another file name (it would be overwritten)")
+        if (why := write_problem(path.parent)) is not None:
             raise MocapError(f"{option} {given}: cannot write there ({why})")
     if len(paths) == 2 and same_file(paths[0][2], paths[1][2]):
         raise MocapError("--out and --overlay name the same file")
@@ -213,7 +216,7 @@ def main(args) -> int:
     if not src.exists():
         log.error("input %s does not exist", src)
         return 2
-    out, overlay = _check_outputs(args, src)
+    out, overlay = _check_outputs(args, src)  # before the model loads: a bad one costs no work
     cfg = ModelConfig(
         path=args.model,
         intra_op_threads=args.threads,
@@ -279,7 +282,12 @@ def main(args) -> int:
         writer.release()
     T = len(rows["timestamps_ns"])
     if T == 0:
-        log.error("no frames read from %s", src)
+        from mocapd.drivers.cameras.cv2_capture import VIDEO_SUFFIXES
+
+        videos = sorted(p.name for p in src.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES) if src.is_dir() else []
+        hint = f": a folder of videos ({', '.join(videos)}), not of images; give one video file as the input" \
+            if videos else ""
+        log.error("no frames read from %s%s", src, hint)
         return 2
     try:
         np.savez_compressed(

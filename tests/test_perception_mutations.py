@@ -1027,7 +1027,41 @@ def test_keypoints_verb_checks_its_outputs_before_the_work(tmp_path, monkeypatch
     err = capfd.readouterr().err
     assert f"--out {bad}" in err and "Traceback" not in err
     assert main(["keypoints", str(vid), "--out", str(tmp_path / "k.npz"), "--overlay", str(vid)]) == 2
-    assert "--overlay" in capfd.readouterr().err and vid.read_bytes() == before
+    assert f"--overlay {vid}: is the input" in capfd.readouterr().err and vid.read_bytes() == before
     assert not (tmp_path / "k.npz").exists()
     assert main(["keypoints", str(vid), "--out", str(tmp_path / "kp")]) == 0
     assert f"wrote {tmp_path / 'kp.npz'}" in capfd.readouterr().out and (tmp_path / "kp.npz").exists()
+
+
+def test_keypoints_verb_names_the_file_it_wrote(tmp_path, monkeypatch, capfd):
+    """numpy appends .npz to an --out without it: the summary named ``k`` (or ``calib.toml``)
+    where ``k.npz`` (``calib.toml.npz``) was written; an --out that is a folder became
+    ``folder.npz`` beside it."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
+    monkeypatch.setattr(_ScriptedDetector, "script", ["body"] * 2)
+    imgs = _image_folder(tmp_path, 2)
+    assert main(["keypoints", str(imgs), "--out", str(tmp_path / "k")]) == 0
+    assert f"wrote {tmp_path / 'k.npz'}" in capfd.readouterr().out
+    assert (tmp_path / "k.npz").is_file() and not (tmp_path / "k").exists()
+    (tmp_path / "res").mkdir()
+    assert main(["keypoints", str(imgs), "--out", str(tmp_path / "res")]) == 2
+    assert f"--out {tmp_path / 'res'}: is a folder" in capfd.readouterr().err
+    assert not (tmp_path / "res.npz").exists()
+
+
+def test_keypoints_verb_on_a_folder_of_videos_says_to_give_the_video(tmp_path, monkeypatch, capfd):
+    """A folder holding the videos (not frames) said only "no frames read from videos"."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
+    (tmp_path / "videos").mkdir()
+    for n in ("cam01.mp4", "cam02.mp4"):
+        (tmp_path / "videos" / n).write_bytes(b"\0" * 16)
+    assert main(["keypoints", str(tmp_path / "videos"), "--out", str(tmp_path / "k.npz")]) == 2
+    err = capfd.readouterr().err
+    assert f"no frames read from {tmp_path / 'videos'}" in err and "cam01.mp4, cam02.mp4" in err
+    assert "give one video file as the input" in err
