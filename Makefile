@@ -3,6 +3,8 @@ PY      ?= python3
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.mocapd-installed
+# every other package at the version last tested (a fresh clone gets what CI ran)
+PIN     := -c constraints.txt
 # torch is pinned to the CPU build that lies on the machine's disk; an open
 # range would pull a multi-GB CUDA build.
 TORCH   := torch==2.13.0
@@ -11,11 +13,11 @@ TORCH   := torch==2.13.0
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q $(TORCH)
-	$(BIN)/python -m pip install -q -e '.[dev,refine,ray]'
+	$(BIN)/python -m pip install -q $(PIN) $(TORCH)
+	$(BIN)/python -m pip install -q $(PIN) -e '.[dev,refine,ray]'
 	# compile the fitting kernels into numba's cache once, here (tens of seconds)
 	$(BIN)/mocapd warm --all
 	touch $(STAMP)
