@@ -17,8 +17,11 @@ neighbours (:func:`fit_sequence`; ``--no-smooth``: the forward, causal pass only
 missing keypoint is one with ``conf = 0``: its kp3d / kp2d may be anything, NaN included (as
 ``mocapd keypoints`` writes frames without a person). NaN or inf anywhere else (where
 conf > 0, in conf or K, or anywhere when there is no conf) is refused, naming the array
-and the first bad frame. OUT's folder must exist and be writable (checked before fitting);
-a name not ending in ``.npz`` gets ``.npz`` appended, and the path written is printed.
+and the first bad frame; so is a kp3d without frames. Only these arrays are read from IN (a
+member holding Python objects is never unpickled: refused when it is one of them). OUT's
+folder must exist and be writable (checked before fitting); a name not ending in ``.npz``
+gets ``.npz`` appended, and the path written is printed; an existing file there that is not
+a ``mocapd fit`` OUT (another take's keypoints, ...) is refused, never overwritten.
 """
 
 from __future__ import annotations
@@ -63,8 +66,11 @@ def load_input(path) -> dict:
         with open(path, "rb") as fh:  # (np.load leaves its own file open when a zip is corrupt)
             z = np.load(fh, allow_pickle=False)
             if isinstance(z, np.lib.npyio.NpzFile):
-                with z:
-                    d = {k: z[k] for k in z.files}
+                with z:  # only the arrays fit reads: another member may be anything (objects)
+                    d = {}
+                    for k in _INPUT_ARRAYS:
+                        if k in z.files:
+                            d[k] = _member(z, k, path)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, RuntimeError) as e:
         # a truncated or corrupt zip (BadZipFile, zlib.error, EOFError; RuntimeError: an
         # encrypted member or an unknown compression method), a pickle, a text file
@@ -83,6 +89,8 @@ def load_input(path) -> dict:
     if kp.ndim != 3 or kp.shape[1:] != (26, 3):
         raise MocapError(f"{path}: kp3d must be (T,26,3), got {kp.shape}")
     T = kp.shape[0]
+    if T == 0:
+        raise MocapError(f"{path}: kp3d has no frames (T = 0): nothing to fit")
     out = {"kp3d": kp}
     shapes = {"conf": (T, 26), "kp2d": (T, 26, 2), "K": (3, 3)}
     for name, shape in shapes.items():
@@ -143,6 +151,21 @@ def load_input(path) -> dict:
     return out
 
 
+_INPUT_ARRAYS = ("kp3d", "conf", "kp2d", "K", "dist")
+
+
+def _member(z, name: str, path: Path) -> np.ndarray:
+    """Member ``name`` of the open npz ``z`` (loaded with allow_pickle=False); one that holds
+    Python objects (a pickle) is refused naming it, never unpickled."""
+    try:
+        return z[name]
+    except ValueError as e:
+        if "allow_pickle" in str(e) or "pickle" in str(e):
+            raise MocapError(f"{path}: {name} holds Python objects (a pickle), which mocapd does not "
+                             "load; write it as an array of numbers") from e  # fmt: skip
+        raise
+
+
 def _numbers(a: np.ndarray, name: str, path: Path) -> np.ndarray:
     """``a`` as float64, or MocapError naming the array (strings, complex, ...)."""
     if a.dtype.kind not in "biuf":
@@ -172,6 +195,26 @@ def output_path(out) -> Path:
     if p.exists() and not os.access(p, os.W_OK):
         raise MocapError(f"--out {out}: {p} exists and is not writable")
     return p
+
+
+_FIT_MEMBERS = ("poses.npy", "trans.npy", "scale.npy", "kp3d_fit.npy")
+
+
+def _not_a_fit(p: Path) -> str | None:
+    """What the existing file ``p`` is when it is not a ``mocapd fit`` OUT (an npz with
+    poses, trans, scale and kp3d_fit), so that --out never replaces a file that is not ours
+    (another take's keypoints, a video); None when there is no file, an empty one or a fit."""
+    if not p.is_file() or p.stat().st_size == 0:
+        return None
+    try:
+        with zipfile.ZipFile(p) as z:
+            names = set(z.namelist())
+    except (OSError, zipfile.BadZipFile) as e:
+        return f"not an npz ({type(e).__name__}: {e})"
+    if all(m in names for m in _FIT_MEMBERS):
+        return None
+    kind = "keypoints (kp3d)" if "kp3d.npy" in names else "an npz"
+    return f"{kind} with {', '.join(sorted(n.removesuffix('.npy') for n in names)[:6]) or 'no arrays'}"
 
 
 def _save(path: Path, arrays: dict) -> None:
@@ -372,6 +415,9 @@ def main(args) -> int:
     for what, f in (("the input", args.input), ("the --config file", args.config), ("the --body file", args.body)):
         if same_file(out_path, f):  # (it was overwritten with the fit)
             raise MocapError(f"--out {args.out}: is {what}; give the fit another file name")
+    if (what := _not_a_fit(out_path)) is not None:  # (it was replaced by the fit, whatever it was)
+        raise MocapError(f"--out {args.out}: exists and is {what}, not a mocapd fit OUT; refusing "
+                         "to overwrite it (choose another --out)")  # fmt: skip
     data = load_input(args.input)
     body = load_body_model(args.body if args.body != "open" else cfg.body)
     t0 = time.perf_counter()

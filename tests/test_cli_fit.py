@@ -505,3 +505,67 @@ def test_the_output_may_not_be_the_input(tmp_path, body_file, capsys):
     cfg.write_text("[fitting]\niters = 1\n")
     assert main(["fit", str(inp), "--out", str(cfg), "--body", str(body_file), "--config", str(cfg)]) == 2
     _one_error_line(capsys, "is the --config file")
+
+
+class _TouchOnLoad:
+    """Unpickling this creates ``path``: a pickle inside IN that numpy loaded would show."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        return (Path.touch, (Path(self.path),))
+
+
+def test_object_arrays_in_the_input_are_never_unpickled(tmp_path, body_file, capsys):
+    """An npz member that holds Python objects (a pickle) is not loaded: an unused one is
+    left alone (the fit runs), a needed one is refused naming it. Before, either was 'not an
+    npz (neither a zip of arrays nor an .npy ...)' about a file that is an npz."""
+    _, _, _, kp = _seq(3)
+    marker = tmp_path / "unpickled"
+    junk = np.empty(1, dtype=object)
+    junk[0] = _TouchOnLoad(marker)
+    inp, out = tmp_path / "in.npz", tmp_path / "o.npz"
+    np.savez(inp, kp3d=kp, conf=np.ones((3, 26)), notes=junk)
+    assert _fit(inp, out, body_file, "--iters", "1") == 0
+    assert out.is_file() and not marker.exists()
+    capsys.readouterr()
+    objs = np.empty((3, 26, 3), dtype=object)
+    objs[...] = 0.0
+    objs[0, 0, 0] = _TouchOnLoad(marker)
+    np.savez(inp, kp3d=objs)
+    assert _fit(inp, tmp_path / "o2.npz", body_file) == 2
+    _one_error_line(capsys, "in.npz", "kp3d", "Python objects")
+    assert not marker.exists() and not (tmp_path / "o2.npz").exists()
+
+
+def test_an_input_without_frames_is_refused(tmp_path, body_file, capsys):
+    """kp3d (0, 26, 3): a clear error, no OUT (it wrote an empty OUT and printed 'fitted 0
+    frames ... (719 ms/frame)')."""
+    inp, out = tmp_path / "in.npz", tmp_path / "o.npz"
+    np.savez(inp, kp3d=np.zeros((0, 26, 3)), conf=np.zeros((0, 26)))
+    assert _fit(inp, out, body_file) == 2
+    _one_error_line(capsys, "in.npz", "kp3d has no frames")
+    assert not out.exists()
+
+
+def test_an_existing_file_that_is_not_a_fit_is_never_overwritten(tmp_path, body_file, capsys):
+    """--out naming another take's keypoints (or any file that is not a ``mocapd fit`` OUT)
+    is refused before fitting, the file left as it was; a previous fit OUT is replaced."""
+    _, _, _, kp = _seq(3)
+    inp = tmp_path / "a.kp.npz"
+    np.savez(inp, kp3d=kp, conf=np.ones((3, 26)))
+    other = tmp_path / "b.kp.npz"
+    np.savez(other, kp3d=kp[::-1], conf=np.ones((3, 26)))
+    notes = tmp_path / "notes.npz"
+    notes.write_text("my notes\n")
+    for f in (other, notes):
+        before = f.read_bytes()
+        assert _fit(inp, f, body_file, "--iters", "1") == 2
+        _one_error_line(capsys, f"--out {f}", "not a mocapd fit", "refusing to overwrite")
+        assert f.read_bytes() == before
+    fit = tmp_path / "fit.npz"
+    assert _fit(inp, fit, body_file, "--iters", "1") == 0
+    first = fit.read_bytes()
+    assert _fit(inp, fit, body_file, "--iters", "2") == 0  # our own OUT: a rerun replaces it
+    assert fit.read_bytes() != first
