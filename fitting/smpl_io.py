@@ -271,10 +271,10 @@ def smpl_arrays_to_model(d: dict, name: str = "smpl") -> BodyModel:
         raise ModelError(f"{who}: kintree_table must be (2, {N_JOINTS}) (parent ids over "
                          f"joint ids), got {kintree.shape}")  # fmt: skip
     if J_reg.ndim != 2 or J_reg.shape[0] != N_JOINTS or kintree.shape[-1] != N_JOINTS:
-        raise ModelError(
-            f"{who}: {J_reg.shape[0] if J_reg.ndim else 0} joints; only the 24-joint SMPL body "
-            "is supported (not SMPL-H/SMPL-X)"
-        )
+        nj = J_reg.shape[0] if J_reg.ndim else 0
+        what = (f"{nj} joints" if nj == kintree.shape[-1] else
+                f"J_regressor has {nj} joints, kintree_table has {kintree.shape[-1]} joints")  # fmt: skip
+        raise ModelError(f"{who}: {what}; only the 24-joint SMPL body is supported (not SMPL-H/SMPL-X)")
     if J_reg.shape[1] != v.shape[0]:
         raise ModelError(f"{who}: J_regressor must be ({N_JOINTS}, V) with V = {v.shape[0]} "
                          f"vertices of v_template, got {J_reg.shape}")  # fmt: skip

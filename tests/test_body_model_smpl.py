@@ -350,3 +350,13 @@ def test_a_pkl_with_an_unknown_codec_or_objects_that_hold_themselves_is_refused(
         (tmp_path / name).write_bytes(data)
         with pytest.raises(ModelError, match=name.replace(".", r"\.") + ": not a readable SMPL pickle"):
             load_body_model(tmp_path / name)
+
+
+def test_a_kintree_of_more_joints_than_the_regressor_is_named(tmp_path, smpl_arrays):
+    """kintree_table of 52 joints with a 24-row J_regressor (an SMPL+H tree): the message named
+    '24 joints; only the 24-joint SMPL body is supported', contradicting itself."""
+    kt = np.stack([np.r_[SMPL_PARENTS, np.full(28, 20)], np.arange(52)])
+    path = tmp_path / "mixed.npz"
+    np.savez(path, **dict(_without_posedirs(smpl_arrays), kintree_table=kt))
+    with pytest.raises(ModelError, match=r"mixed\.npz: .*kintree_table has 52 joints.*24-joint SMPL body"):
+        load_body_model(path)
