@@ -94,8 +94,12 @@ class BodyModel:
     (then T = 1). betas: (B',) or (T, B'); B' < B: the missing ones are 0; B' > B: the
     extra ones must be 0 (so a consumer written for 10 betas may pass zero-padded betas to
     a model with fewer).
-    trans: (3,) or (T, 3). scale: scalar or (T,). Posed point =
-    scale * model-space point + trans. Every output has a leading T axis.
+    trans: (3,) or (T, 3). scale: scalar or (T,), > 0. Posed point =
+    scale * model-space point + trans. Every output has a leading T axis. Other shapes, NaN
+    or inf in any argument, and scale <= 0 (a collapsed or mirrored body) are a ValueError
+    naming the argument. Long sequences are computed in chunks of frames (the temporaries
+    stay those of a chunk). stature_m / bone_lengths / rest_keypoints describe one shape:
+    betas (B,).
     """
 
     def __init__(
@@ -226,6 +230,9 @@ class BodyModel:
         if betas is None:
             return np.zeros(B)
         b = np.asarray(betas, dtype=np.float64)
+        if b.ndim not in (1, 2):
+            raise ValueError(f"betas must be (B,) or (T, B), got {b.shape}")
+        _finite(b, "betas hold")
         if b.shape[-1] > B:
             if np.any(b[..., B:] != 0):
                 raise ValueError(f"{b.shape[-1]} betas given, the model has {B} (the extra "
@@ -248,12 +255,26 @@ class BodyModel:
             p = p.reshape(-1, N_JOINTS, 3)
         elif not (p.ndim == 3 and p.shape[1:] == (N_JOINTS, 3)):
             raise ValueError(f"poses must be (T,72), (72,), (T,24,3) or (24,3); got {p.shape}")
+        _finite(p, "poses hold")
         return p
 
     @staticmethod
     def _trans_scale(T: int, trans, scale) -> tuple[np.ndarray | None, np.ndarray | None]:
-        t = None if trans is None else np.broadcast_to(np.asarray(trans, np.float64), (T, 3))
-        s = None if scale is None else np.broadcast_to(np.asarray(scale, np.float64), (T,))
+        t = s = None
+        if trans is not None:
+            t = np.asarray(trans, np.float64)
+            if t.shape not in ((3,), (1, 3), (T, 3)):
+                raise ValueError(f"trans must be (3,) or (T, 3) with T = {T}, got {t.shape}")
+            t = np.broadcast_to(_finite(t, "trans holds").reshape(-1, 3), (T, 3))
+        if scale is not None:
+            s = np.asarray(scale, np.float64)
+            if s.shape not in ((), (1,), (T,)):
+                raise ValueError(f"scale must be a number or (T,) with T = {T}, got {s.shape}")
+            s = np.broadcast_to(_finite(s, "scale holds").reshape(-1), (T,))
+            if (s <= 0).any():  # 0 collapses the body to a point, < 0 mirrors it
+                i = int(np.argmax(s <= 0))
+                where = f" (frame {i})" if T > 1 else ""
+                raise ValueError(f"scale must be > 0, got {s[i]:g}{where}")
         return t, s
 
     @staticmethod
@@ -280,18 +301,26 @@ class BodyModel:
             return self._J_template + self._J_dirs @ b
         return self._J_template + np.einsum("jcb,tb->tjc", self._J_dirs, b)
 
+    def _one_shape(self, betas) -> np.ndarray:
+        """-> (B,) for the helpers that describe one body; (T, B) betas (T > 1) are refused
+        (they gave a wrong stature silently, or an IndexError)."""
+        b = self._betas(betas)
+        if b.ndim != 1:
+            raise ValueError(f"one shape: betas (B,), got {np.shape(betas)}")
+        return b
+
     def rest_keypoints(self, betas=None) -> np.ndarray:
         """Rest-pose (zero pose) keypoints (26, 3), model space."""
-        return self.keypoints(np.zeros(N_JOINTS * 3), betas=self._betas(betas))[0]
+        return self.keypoints(np.zeros(N_JOINTS * 3), betas=self._one_shape(betas))[0]
 
     def stature_m(self, betas=None) -> float:
         """Standing height in the rest T-pose: top of the head to the lowest sole vertex (m)."""
-        v = self.shaped_vertices(self._betas(betas))
+        v = self.shaped_vertices(self._one_shape(betas))
         return float(v[:, 1].max() - v[:, 1].min())
 
     def bone_lengths(self, betas=None) -> np.ndarray:
         """(24,) distance of each rest joint from its parent (0 for the root), metres."""
-        J = self.rest_joints(betas)
+        J = self.rest_joints(self._one_shape(betas))
         d = np.zeros(N_JOINTS)
         d[1:] = np.linalg.norm(J[1:] - J[self.parents[1:]], axis=-1)
         return d
@@ -345,8 +374,30 @@ class BodyModel:
         M[:, :, 3, 3] = 1.0
         return M
 
+    def _chunked(self, f, per_frame: int, poses, betas, trans, scale):
+        """``f(poses, betas, trans, scale)`` over slices of the frames, each ~_CHUNK values of
+        ``per_frame`` per frame, into one (T, ...) result: the temporaries of a long sequence
+        stay those of a chunk (None when one chunk holds them all: ``f`` is called as is)."""
+        p = self._poses(poses)
+        T, n = p.shape[0], max(1, _CHUNK // max(per_frame, 1))
+        if T <= n:
+            return None
+        b = self._betas(betas, T)
+        t, s = self._trans_scale(T, trans, scale)
+        out = None
+        for i in range(0, T, n):
+            k = slice(i, i + n)
+            r = f(p[k], b[k] if b.ndim == 2 else b, None if t is None else t[k], None if s is None else s[k])
+            if out is None:
+                out = np.empty((T,) + r.shape[1:])
+            out[k] = r
+        return out
+
     def vertices(self, poses, betas=None, trans=None, scale=None) -> np.ndarray:
         """Skinned vertices (T, V, 3) — the full LBS pass."""
+        out = self._chunked(self.vertices, 12 * self.n_vertices, poses, betas, trans, scale)  # (V, 3, 4)
+        if out is not None:
+            return out
         T, b, R, J, G, P = self._prepare(poses, betas)
         v = self.shaped_vertices(b)  # 1. (V, 3) or (T, V, 3)
         v = np.broadcast_to(v, (T,) + self.v_template.shape)
@@ -365,6 +416,10 @@ class BodyModel:
 
     def keypoints(self, poses, betas=None, trans=None, scale=None) -> np.ndarray:
         """Posed keypoints (T, 26, 3) == kp_regressor @ vertices(...), in O(joints)."""
+        pairs = self.kp_pairs.c.size * (9 if self.posedirs is None else 3 * _N_POSE_FEAT)  # G[:, j] or p_posedirs
+        out = self._chunked(self.keypoints, pairs, poses, betas, trans, scale)
+        if out is not None:
+            return out
         T, b, R, J, G, P = self._prepare(poses, betas)
         return self.keypoints_from_fk(G, P, J, b, R if self.posedirs is not None else None,
                                       trans=trans, scale=scale)  # fmt: skip
@@ -428,6 +483,19 @@ class BodyModel:
             f"BodyModel({self.name!r}, V={self.n_vertices}, B={self.n_betas}, "
             f"posedirs={'yes' if self.posedirs is not None else 'no'})"
         )
+
+
+_CHUNK = 1 << 20  # values of the largest per-frame temporary in one chunk of frames (8 MB)
+
+
+def _finite(a: np.ndarray, what: str) -> np.ndarray:
+    """``a``, or ValueError "<what> NaN or inf" naming the first bad frame (leading axis)."""
+    if not np.isfinite(a).all():
+        where = ""
+        if a.ndim > 1:
+            where = f" (first at frame {int(np.argwhere(~np.isfinite(a))[0][0])})"
+        raise ValueError(f"{what} NaN or inf{where}")
+    return a
 
 
 def _dense(a, dtype, name: str = "array", who: str = "body model") -> np.ndarray:

@@ -236,3 +236,76 @@ def test_global_transforms_reproduce_skinning(toy):
     per_joint = np.einsum("tjab,tvjb->tvja", M[..., :3, :3], local) + M[:, None, :, :3, 3]
     ref = np.einsum("vj,tvja->tva", toy.weights, per_joint)
     np.testing.assert_allclose(toy.vertices(poses, betas, t, s), ref, atol=1e-12)
+
+
+def test_one_shape_helpers_refuse_per_frame_betas(toy):
+    """stature_m / bone_lengths / rest_keypoints take one shape: (T, B) betas gave a silently
+    wrong stature (the spread of vertex 1 over the frames) and an IndexError."""
+    b = np.ones((3, 10))
+    for f in ("stature_m", "bone_lengths", "rest_keypoints", "keypoint_bone_lengths"):
+        with pytest.raises(ValueError, match=r"one shape: betas \(B,\), got \(3, 10\)"):
+            getattr(toy, f)(b)
+    assert toy.stature_m(b[:1]) == toy.stature_m(b[0])  # (1, B) is one shape
+
+
+@pytest.mark.parametrize(
+    "kw,msg",
+    [
+        (dict(betas=1.0), r"betas must be \(B,\) or \(T, B\), got \(\)"),
+        (dict(betas=np.zeros((1, 1, 10))), r"betas must be \(B,\) or \(T, B\), got \(1, 1, 10\)"),
+        (dict(trans=np.zeros((2, 3))), r"trans must be \(3,\) or \(T, 3\) with T = 4, got \(2, 3\)"),
+        (dict(trans=np.zeros(4)), r"trans must be \(3,\) or \(T, 3\) with T = 4, got \(4,\)"),
+        (dict(scale=np.ones(3)), r"scale must be a number or \(T,\) with T = 4, got \(3,\)"),
+        (dict(scale=0.0), r"scale must be > 0, got 0"),
+        (dict(scale=np.array([1.0, 1.0, -1.0, 1.0])), r"scale must be > 0, got -1 \(frame 2\)"),
+        (dict(scale=np.nan), r"scale holds NaN or inf"),
+        (dict(trans=np.array([0.0, np.inf, 0.0])), r"trans holds NaN or inf"),
+        (dict(betas=np.r_[np.zeros(9), np.nan]), r"betas hold NaN or inf"),
+        (dict(poses=np.where(np.arange(4)[:, None] == 2, np.nan, np.zeros((4, 72)))),
+         r"poses hold NaN or inf \(first at frame 2\)"),
+    ],
+    ids=["betas-scalar", "betas-3d", "trans-T", "trans-1d", "scale-T", "scale-0", "scale-neg",
+         "scale-nan", "trans-inf", "betas-nan", "poses-nan"],  # fmt: skip
+)
+def test_odd_arguments_are_refused_naming_them(toy, kw, msg):
+    """Every forward pass refuses them with a ValueError naming the argument: numpy's
+    IndexError / broadcast / einsum messages before, and a mirrored (scale < 0), collapsed
+    (scale 0) or NaN body returned silently."""
+    args = dict(poses=np.zeros((4, 72)), betas=None, trans=None, scale=None)
+    args.update(kw)
+    for f in ("keypoints", "joints", "vertices", "global_transforms"):
+        with pytest.raises(ValueError, match=msg):
+            getattr(toy, f)(args["poses"], args["betas"], args["trans"], args["scale"])
+
+
+def test_many_frames_of_vertices_and_keypoints_in_bounded_memory(toy):
+    """vertices() of T frames held ~8x its output at once ((T, V, 3, 4) blended transforms: a
+    10k-frame take of the open body needed ~25 GB), keypoints() ~a hundred times its output
+    (1e5 frames of the open body: 2.7 GB for a 62 MB result); now in chunks of frames: the
+    same values, a bounded amount beyond the output."""
+    import tracemalloc
+
+    rng = np.random.default_rng(0)
+    T = 20000
+    poses = rng.normal(scale=0.4, size=(T, 72))
+    betas = rng.normal(size=(T, 10))
+    trans, scale = rng.normal(size=(T, 3)), 1.0 + 0.1 * rng.random(T)
+    Tv = 4000
+    tracemalloc.start()
+    try:
+        v = toy.vertices(poses[:Tv], betas[:Tv], trans[:Tv], scale[:Tv])
+        _, peak_v = tracemalloc.get_traced_memory()
+        del v
+        tracemalloc.reset_peak()
+        k = toy.keypoints(poses, betas, trans, scale)
+        _, peak_k = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    out_v = Tv * toy.n_vertices * 3 * 8
+    assert peak_v < out_v + 50e6, (peak_v, out_v)  # (was 640 MB for 77 MB)
+    assert peak_k < k.nbytes + 50e6, (peak_k, k.nbytes)  # (was ~240 MB for 12 MB)
+    for i in (0, 777, Tv - 1):
+        np.testing.assert_allclose(toy.vertices(poses[i], betas[i], trans[i], scale[i])[0],
+                                   toy.vertices(poses[:Tv], betas[:Tv], trans[:Tv], scale[:Tv])[i], atol=1e-12)  # fmt: skip
+    for i in (0, 777, 12345, T - 1):
+        np.testing.assert_allclose(toy.keypoints(poses[i], betas[i], trans[i], scale[i])[0], k[i], atol=1e-12)
