@@ -876,8 +876,25 @@ def kama(body, kp3d, conf, betas=None) -> tuple[np.ndarray, float, np.ndarray]:
 
     Returns ``(pose_aa (24, 3), scale, trans (3,))`` such that
     ``body.keypoints(pose_aa, betas, trans, scale)`` approximates ``kp3d``.
-    Keypoints with confidence 0 or non-finite coordinates are ignored.
+    Keypoints with confidence 0 or non-finite coordinates are ignored. betas as the body
+    model takes them for one shape: (B',), missing ones 0, extra ones must be 0; a wrong
+    shape, NaN / inf betas are a ValueError.
     """
+    if np.size(kp3d) != N_KP * 3:
+        raise ValueError(f"kp3d must be ({N_KP}, 3), got {np.shape(kp3d)}")
+    if np.size(conf) != N_KP:
+        raise ValueError(f"conf must be ({N_KP},), got {np.shape(conf)}")
+    if betas is not None:
+        b = np.asarray(betas, dtype=np.float64)
+        if b.ndim != 1 and not (b.ndim == 2 and b.shape[0] == 1):
+            raise ValueError(f"betas must be (B,), got {b.shape}")
+        b = b.ravel()
+        if not np.isfinite(b).all():
+            raise ValueError("betas hold NaN or inf")
+        n = body.n_betas
+        if b.size > n and np.any(b[n:] != 0):  # (the kinematics drop them: the fit would not be the body's)
+            raise ValueError(f"{b.size} betas given, the model has {n} (the extra ones must be 0)")
+        betas = b
     k = _CACHE.get(body)
     if k is None:
         k = _CACHE[body] = Kama(body)

@@ -261,3 +261,27 @@ def test_a_body_whose_rest_bone_has_no_length_fits_finite(toy):
     k = Kama(body)
     for r in (k(X, np.ones(26)), k.call_reference(X, np.ones(26))):
         assert np.isfinite(r.pose_aa).all() and np.isfinite(r.trans).all() and np.isfinite(r.scale)
+
+
+@pytest.mark.parametrize(
+    "args,msg",
+    [
+        (dict(betas=np.r_[np.zeros(10), 0.5]), r"11 betas given, the model has 10 \(the extra ones must be 0\)"),
+        (dict(betas=np.ones((2, 10))), r"betas must be \(B,\), got \(2, 10\)"),
+        (dict(betas=np.r_[np.zeros(9), np.nan]), r"betas hold NaN or inf"),
+        (dict(kp3d=np.zeros((2, 26, 3))), r"kp3d must be \(26, 3\), got \(2, 26, 3\)"),
+        (dict(conf=1.0), r"conf must be \(26,\), got \(\)"),
+    ],
+    ids=["extra-betas", "per-frame-betas", "nan-betas", "kp3d-2-frames", "conf-scalar"],
+)
+def test_kama_refuses_what_the_body_model_would(toy, args, msg):
+    """kama(): betas the body model refuses (non-zero beyond its B, one per frame, NaN) were
+    used silently (dropped, the first row, a NaN pose), so ``body.keypoints(pose, betas, ...)``
+    did not reproduce the fit or raised; a wrong kp3d / conf shape was numpy's 'cannot
+    reshape'."""
+    a = dict(kp3d=toy.rest_keypoints(), conf=np.ones(26), betas=None)
+    a.update(args)
+    with pytest.raises(ValueError, match=msg):
+        kama(toy, a["kp3d"], a["conf"], a["betas"])
+    aa, s, t = kama(toy, toy.rest_keypoints(), np.ones(26), np.r_[np.ones(3), np.zeros(9)])  # zero extras: fine
+    assert np.isfinite(aa).all() and s > 0
