@@ -47,7 +47,9 @@ log = logging.getLogger(__name__)
 def add_arguments(p) -> None:
     p.add_argument("input", metavar="IN.npz", help="kp3d (T,26,3) m; optional conf, kp2d, K")
     p.add_argument("--out", required=True, metavar="OUT.npz", help="output npz")
-    p.add_argument("--body", default="open", help='"open" (shipped) or a body-model / SMPL file')
+    p.add_argument("--body", default=None,
+                   help='"open" (shipped) or a body-model / SMPL file (default: the --config\'s '
+                        'fitting.body, else "open")')  # fmt: skip
     p.add_argument("--iters", type=int, default=None, help="refinement iterations per frame")
     p.add_argument("--solver", choices=("lm", "adam"), default=None, help="refinement solver")
     p.add_argument("--no-shape", action="store_true", help="keep betas at zero")
@@ -412,14 +414,16 @@ def main(args) -> int:
     out_path = output_path(args.out)  # before the fit: a bad --out must not cost the work
     from mocapd.daemon.writable import same_file
 
-    for what, f in (("the input", args.input), ("the --config file", args.config), ("the --body file", args.body)):
+    body_arg = args.body if args.body is not None else cfg.body  # (given "open" wins over the config's)
+    for what, f in (("the input", args.input), ("the --config file", args.config),
+                    ("the --body file", None if body_arg == "open" else body_arg)):  # fmt: skip
         if same_file(out_path, f):  # (it was overwritten with the fit)
             raise MocapError(f"--out {args.out}: is {what}; give the fit another file name")
     if (what := _not_a_fit(out_path)) is not None:  # (it was replaced by the fit, whatever it was)
         raise MocapError(f"--out {args.out}: exists and is {what}, not a mocapd fit OUT; refusing "
                          "to overwrite it (choose another --out)")  # fmt: skip
     data = load_input(args.input)
-    body = load_body_model(args.body if args.body != "open" else cfg.body)
+    body = load_body_model(body_arg)
     t0 = time.perf_counter()
     out = fit_sequence(data, body, cfg, smooth=not args.no_smooth)
     dt = time.perf_counter() - t0

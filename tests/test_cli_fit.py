@@ -569,3 +569,17 @@ def test_an_existing_file_that_is_not_a_fit_is_never_overwritten(tmp_path, body_
     first = fit.read_bytes()
     assert _fit(inp, fit, body_file, "--iters", "2") == 0  # our own OUT: a rerun replaces it
     assert fit.read_bytes() != first
+
+
+def test_body_open_given_wins_over_the_configs_body(tmp_path, body_file, capsys):
+    """``--body open`` with a --config whose fitting.body is a file fitted the config's body
+    (--body's default was "open", so giving it could not be told from leaving it out)."""
+    _, _, _, kp = _seq(2)
+    inp = tmp_path / "in.npz"
+    np.savez(inp, kp3d=kp)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f'[fitting]\nbody = "{body_file}"\niters = 0\n')
+    assert main(["fit", str(inp), "--out", str(tmp_path / "a.npz"), "--config", str(cfg)]) == 0
+    assert "with body 'toy'" in capsys.readouterr().out  # the config's body when --body is not given
+    assert main(["fit", str(inp), "--out", str(tmp_path / "b.npz"), "--config", str(cfg), "--body", "open"]) == 0
+    assert "with body 'open'" in capsys.readouterr().out
