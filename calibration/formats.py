@@ -122,11 +122,9 @@ def save_calibration(cams: Mapping[str, CameraModel] | list[CameraModel], path: 
     """Write cameras as anipose/Pose2Sim TOML (``[cam_0] ... [metadata]``); returns the path."""
     p = Path(path)
     text = dumps_toml(cams, metadata)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(p)
-    return p
+    from mocapd.daemon.writable import replace_atomically
+
+    return replace_atomically(p, lambda tmp: tmp.write_text(text, encoding="utf-8"))
 
 
 def dumps_toml(cams: Mapping[str, CameraModel] | list[CameraModel], metadata: Mapping | None = None) -> str:

@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import os
 import tempfile
+import threading
 import zipfile
 from pathlib import Path
 
@@ -15,7 +16,7 @@ import numpy as np
 
 from mocapd.daemon.errors import MocapError
 
-__all__ = ["save_npz_deterministic", "same_file", "write_problem"]
+__all__ = ["replace_atomically", "save_npz_deterministic", "same_file", "write_problem"]
 
 
 def same_file(out: str | Path, other: str | Path | None) -> bool:
@@ -50,13 +51,31 @@ def write_problem(folder: str | Path, create: bool = True) -> str | None:
     return None
 
 
+def replace_atomically(path: str | Path, write) -> Path:
+    """``write(tmp)`` into a new temporary file beside ``path`` (a hidden name of this process
+    and thread, created exclusively: no file of the user's is replaced on the way; the
+    permissions a plain open() gives), then move it over ``path`` in one step. The temporary
+    file is removed when ``write`` or the move fails. Raises what they raise."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    with open(tmp, "x"):  # FileExistsError rather than replacing a file of that name
+        pass
+    try:
+        write(tmp)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
 def save_npz_deterministic(path: str | Path, arrays: dict) -> Path:
     """An .npz numpy can load, byte-identical for identical arrays (fixed zip
     dates, sorted members, stored uncompressed, no pickles)."""
     path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(tmp: Path) -> None:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
             for name in sorted(arrays):
                 buf = io.BytesIO()
@@ -64,7 +83,9 @@ def save_npz_deterministic(path: str | Path, arrays: dict) -> Path:
                 info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
                 info.external_attr = 0o644 << 16
                 z.writestr(info, buf.getvalue())
-        tmp.replace(path)
+
+    try:
+        replace_atomically(path, write)
     except OSError as e:
         raise MocapError(f"cannot write {path}: {e.strerror or e}") from e
     return path

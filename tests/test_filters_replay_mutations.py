@@ -513,3 +513,38 @@ def test_a_replay_ends_as_soon_as_one_file_fails_also_while_another_still_plays(
     t.join(10)
     assert stopped_by_itself and len(err) == 1
     assert str(err[0]) == "cannot replay: a.mp4: cannot be decoded"
+
+
+def test_atomic_writes_never_replace_a_file_beside_their_output(tmp_path):
+    """POSES.npz and a calibration TOML were written through a fixed ``<name>.tmp`` beside
+    them: a user's file of that name was replaced, and a failed write left it behind."""
+    from mocapd.calibration.formats import load_calibration, save_calibration
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.daemon.errors import MocapError
+    from mocapd.daemon.writable import replace_atomically, save_npz_deterministic
+
+    out = tmp_path / "poses.npz"
+    (tmp_path / "poses.npz.tmp").write_text("mine")
+    save_npz_deterministic(out, {"a": np.arange(3)})
+    assert (tmp_path / "poses.npz.tmp").read_text() == "mine"
+    np.testing.assert_array_equal(np.load(out)["a"], np.arange(3))
+    toml = tmp_path / "calib.toml"
+    (tmp_path / "calib.toml.tmp").write_text("mine too")
+    cam = CameraModel("cam01", np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]), np.zeros(5), (640, 480))
+    save_calibration([cam], toml)
+    assert (tmp_path / "calib.toml.tmp").read_text() == "mine too" and "cam01" in load_calibration(toml)
+
+    def fails(tmp):
+        tmp.write_text("half")
+        raise OSError(28, "No space left on device")
+
+    before = sorted(p.name for p in tmp_path.iterdir())
+    with pytest.raises(OSError, match="No space"):
+        replace_atomically(out, fails)
+    assert sorted(p.name for p in tmp_path.iterdir()) == before  # nothing left, poses.npz kept
+    np.testing.assert_array_equal(np.load(out)["a"], np.arange(3))
+    with pytest.raises(ValueError, match="allow_pickle"):
+        save_npz_deterministic(out, {"a": np.array([object()], dtype=object)})  # no pickles
+    with pytest.raises(MocapError, match=r"cannot write .*x\.npz"):
+        save_npz_deterministic(tmp_path / "poses.npz.tmp" / "x.npz", {"a": np.arange(3)})  # under a file
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
