@@ -518,8 +518,8 @@ def test_a_replay_ends_as_soon_as_one_file_fails_also_while_another_still_plays(
 def test_atomic_writes_never_replace_a_file_beside_their_output(tmp_path):
     """POSES.npz and a calibration TOML were written through a fixed ``<name>.tmp`` beside
     them: a user's file of that name was replaced, and a failed write left it behind."""
-    from mocapd.calibration.formats import load_calibration, save_calibration
     from mocapd.calibration.camera import CameraModel
+    from mocapd.calibration.formats import load_calibration, save_calibration
     from mocapd.daemon.errors import MocapError
     from mocapd.daemon.writable import replace_atomically, save_npz_deterministic
 
