@@ -23,7 +23,8 @@ implementations; it is also run to equal error (more iterations, three learning 
 cheapest setting that matches KAMA + LM's MPJPE-24 at 20 mm noise is the one compared), since
 100 iterations leave it at about twice our error. The motions are "one person, random shape": a sequence keeps one shape
 (the streaming fitter's shape posterior and ``mocapd fit``'s one ``betas`` are measured on
-them). The last lines say which of the issue's targets are met.
+them). KAMA+GS1 / GS2: KAMA and one / two block Gauss-Seidel sweeps (``Refiner.kama_gs``,
+one compiled call, timed whole). The last lines say which of the issue's targets are met.
 
 Run: ``python bench/fitting.py [--frames 60] [--body open|toy|PATH]``.
 """
@@ -212,6 +213,7 @@ def run(body, frames: int, seed: int, iters: int):
     cfg = FittingConfig()
     ref = Refiner(body, kin=kama.kin, w_2d=cfg.w_2d, w_3d=cfg.w_3d, w_pose=cfg.w_pose,
                   w_shape=cfg.w_shape, fit_shape=True)  # fmt: skip
+    ref.kama_gs(kama, kama.kin.rest_keypoints(), np.ones(26))  # compiled before the frames
     th, be_rand, tr = ground_truth(body, frames, rng)
     rows = []
     # (label, noise mm, dropped fraction, shapes): "mean shape" = betas 0 in the ground truth
@@ -221,8 +223,8 @@ def run(body, frames: int, seed: int, iters: int):
         be = be_rand if shaped else np.zeros_like(be_rand)
         kp_gt = np.stack([body.keypoints(th[i], be[i], tr[i])[0] for i in range(frames)])
         kp, conf = add_noise(kp_gt, noise, drop, rng)
-        names = ["KAMA", "KAMA+LM1", f"KAMA+LM{iters}", "KAMA+LM20", "KAMA+Adam100",
-                 "SMPLify-Adam100"]  # fmt: skip
+        names = ["KAMA", "KAMA+GS1", "KAMA+GS2", "KAMA+LM1", f"KAMA+LM{iters}", "KAMA+LM20",
+                 "KAMA+Adam100", "SMPLify-Adam100"]  # fmt: skip
         res = {k: [] for k in dict.fromkeys(names)}
         tms = {k: [] for k in res}
         for i in range(frames):
@@ -231,6 +233,10 @@ def run(body, frames: int, seed: int, iters: int):
             init = FitState(r.pose_aa, np.zeros(kama.kin.n_betas), r.scale, r.trans)
             res["KAMA"].append(init)
             tms["KAMA"].append(tk)
+            for name, sw in (("KAMA+GS1", 1), ("KAMA+GS2", 2)):  # KAMA and the sweeps: one call
+                (s, _), t = timed(ref.kama_gs, kama, kp[i], conf[i], sw)
+                res[name].append(s)
+                tms[name].append(t)
             for name, fn, kw in (
                 ("KAMA+LM1", ref.solve_lm, {"iters": 1}),
                 (f"KAMA+LM{iters}", ref.solve_lm, {"iters": iters}),
@@ -480,12 +486,13 @@ def report_targets(by: dict, iters: int, stream: bool, sweep=None) -> None:
     for label, r in kp:
         print(f"  exact keypoints <= 2 mm (KP), {label} {r[1]}: {r[2]['kp']:.2f} mm -> "
               f"{_yes(r[2]['kp'] <= 2.0)}")  # fmt: skip
-    for name in ("KAMA+LM1", lm):
+    for name in ("KAMA+GS1", "KAMA+GS2", "KAMA+LM1", lm):
         r = by[("20 mm", name)]
         gain = 1 - r[2]["mpjpe"] / k20[2]["mpjpe"]
         print(f"  refinement >= 15% better than KAMA alone (MPJPE-24), {name}: {100 * gain:+.0f}% -> "
               f"{_yes(gain >= 0.15)}")  # fmt: skip
-    cand = [("cold " + n, by[("20 mm", n)], base) for n in ("KAMA", "KAMA+LM1", lm)]
+    cand = [("cold " + n, by[("20 mm", n)], base)
+            for n in ("KAMA", "KAMA+GS1", "KAMA+GS2", "KAMA+LM1", lm)]
     if stream:
         cand.append(("streaming (shape window)", by[("motion, 20 mm", f"stream LM{iters}")], base))
         cand.append(("streaming (shape fixed)",

@@ -246,3 +246,99 @@ def test_jacobi_kabsch_matches_lapack_kabsch():
             np.testing.assert_allclose(R2, R1, atol=1e-9, err_msg=str(i))
             np.testing.assert_allclose(R2 @ R2.T, np.eye(3), atol=1e-12)
             assert np.linalg.det(R2) > 0
+
+
+@pytest.mark.parametrize("fit_shape", [True, False])
+def test_fused_gs_matches_reference(refs, fit_shape):
+    """The compiled block Gauss-Seidel sweep (no H formed: per-block products and a running
+    J step per keypoint) against the sweep on the dense normal equations of Refiner.evaluate,
+    with L2D views, the temporal term, the shape prior or fixed betas."""
+    _, R = refs
+    ref = R[fit_shape]
+    rng = np.random.default_rng(51 + fit_shape)
+    for i in range(6):
+        st, fd = _frame(ref, rng, views=bool(i % 2), temporal=i < 3)
+        for kw in ({"sweeps": 1}, {"sweeps": 3}, {"sweeps": 2, "lam": 0.0, "max_step": 0.05}):
+            a, ia = ref.solve_gs(st, fd, **kw)
+            kp_a = ref.last_fk.kp.copy()
+            b, ib = ref.solve_gs_reference(st, fd, **kw)
+            assert ia.accepted == ib.accepted
+            assert ia.cost == pytest.approx(ib.cost, rel=1e-9)
+            assert ia.cost_init == pytest.approx(ib.cost_init, rel=1e-12)
+            np.testing.assert_allclose(a.theta, b.theta, atol=1e-8)
+            np.testing.assert_allclose(a.betas, b.betas, atol=1e-8)
+            assert a.scale == pytest.approx(b.scale, rel=1e-9)
+            np.testing.assert_allclose(a.trans, b.trans, atol=1e-9)
+            np.testing.assert_allclose(kp_a, ref.kin.forward(a.theta, ref.kin.shape(a.betas)).kp,
+                                       atol=1e-12)  # fmt: skip
+
+
+def test_gs_step_is_a_descent_direction_consistent_with_the_gradient(refs):
+    """One sweep's step d from the start: g . d < 0 (g = J^T r, finite-difference tested
+    above) and the cost's directional derivative along d, by central differences, is 2 g . d."""
+    _, R = refs
+    ref = R[True]
+    rng = np.random.default_rng(61)
+    for i in range(4):
+        st, fd = _frame(ref, rng, views=bool(i % 2))
+        x0 = ref.pack(st)
+        out, info = ref.solve_gs(st, fd, sweeps=1)
+        assert info.accepted == 1 and info.cost < info.cost_init
+        d = ref.pack(out) - x0
+        args = ref._fused_args(fd, st.betas)
+        g = _fused.evaluate(x0, 1, *args)[2]
+        assert g @ d < 0
+        eps = 1e-6
+        num = (_fused.evaluate(x0 + eps * d, 0, *args)[0]
+               - _fused.evaluate(x0 - eps * d, 0, *args)[0]) / (2 * eps)  # fmt: skip
+        assert num == pytest.approx(2.0 * (g @ d), rel=1e-5)
+
+
+def test_gs_lowers_the_cost_and_never_returns_worse_than_its_start(refs):
+    """Sweeps lower the cost; one that raises it is undone (here forced with a negative
+    damping, which shrinks the blocks' diagonals: over-long steps), so the returned state is
+    never worse than the start, and the reported cost is the returned state's."""
+    _, R = refs
+    ref = R[True]
+    rng = np.random.default_rng(71)
+    undone = 0
+    for i in range(6):
+        st, fd = _frame(ref, rng, views=bool(i % 2))
+        for lam in (1e-2, -0.9):
+            out, info = ref.solve_gs(st, fd, sweeps=3, lam=lam, max_step=3.0)
+            assert info.cost <= info.cost_init
+            c = ref.evaluate(ref.pack(out), fd, out.betas, jac=False)[0]
+            assert c == pytest.approx(info.cost, rel=1e-12)
+            if lam > 0:
+                assert info.accepted >= 1 and info.cost < 0.9 * info.cost_init
+            if info.accepted < 3:
+                undone += 1
+            if info.accepted == 0:
+                np.testing.assert_array_equal(ref.pack(out), ref.pack(st))
+    assert undone > 0  # the undo path was taken
+
+
+def test_fused_kama_gs_matches_kama_then_gs(toy, refs):
+    """kama_gs (one call) = Kama then solve_gs on a FrameData of the sanitised keypoints."""
+    from mocapd.fitting.kama import sanitize
+
+    kama, R = refs
+    ref = R[True]
+    rng = np.random.default_rng(81)
+    th = sample_limited_poses(6, rng, frac=0.8)
+    be = rng.normal(scale=0.7, size=(6, 10))
+    for i in range(6):
+        X = toy.keypoints(th[i].reshape(1, 72), be[i])[0] + rng.normal(scale=0.02, size=(26, 3))
+        conf = rng.uniform(0.3, 1.0, 26) if i % 2 else np.ones(26)
+        if i % 3 == 1:
+            conf[rng.uniform(size=26) < 0.3] = 0.0
+        if i == 2:
+            X[6] = np.nan
+        for sweeps in (1, 2):
+            a, ia = ref.kama_gs(kama, X, conf, sweeps)
+            r = kama(X, conf)
+            Xs, cs = sanitize(X, conf)
+            b, ib = ref.solve_gs(FitState(r.pose_aa, np.zeros(ref.nb), r.scale, r.trans),
+                                 FrameData(Xs, cs), sweeps)  # fmt: skip
+            assert ia.accepted == ib.accepted and ia.cost == pytest.approx(ib.cost, rel=1e-12)
+            np.testing.assert_allclose(ref.pack(a), ref.pack(b), atol=1e-12)
