@@ -23,9 +23,7 @@ implementations; it is also run to equal error (more iterations, three learning 
 cheapest setting that matches KAMA + LM's MPJPE-24 at 20 mm noise is the one compared), since
 100 iterations leave it at about twice our error. The motions are "one person, random shape": a sequence keeps one shape
 (the streaming fitter's shape posterior and ``mocapd fit``'s one ``betas`` are measured on
-them). KAMA+GS1 / GS2: KAMA and one / two block Gauss-Seidel sweeps (``Refiner.kama_gs``,
-one compiled call, timed whole, after a baseline solve as KAMA is; "betas fixed": at 0, no
-shape block). The last lines say which of the issue's targets are met.
+them). The last lines say which of the issue's targets are met.
 
 Run: ``python bench/fitting.py [--frames 60] [--body open|toy|PATH]``.
 """
@@ -214,13 +212,6 @@ def run(body, frames: int, seed: int, iters: int):
     cfg = FittingConfig()
     ref = Refiner(body, kin=kama.kin, w_2d=cfg.w_2d, w_3d=cfg.w_3d, w_pose=cfg.w_pose,
                   w_shape=cfg.w_shape, fit_shape=True)  # fmt: skip
-    # KAMA and block Gauss-Seidel sweeps in one call; also with the betas fixed (at 0: no shape
-    # block, no shape Jacobian)
-    ref0 = Refiner(body, kin=kama.kin, w_2d=cfg.w_2d, w_3d=cfg.w_3d, w_pose=cfg.w_pose,
-                   w_shape=cfg.w_shape, fit_shape=False)  # fmt: skip
-    gs_rows = (("KAMA+GS1", 1, ref), ("KAMA+GS2", 2, ref), ("KAMA+GS1 betas fixed", 1, ref0))
-    for _n, sw, rr in gs_rows:  # compiled before the frames
-        rr.kama_gs(kama, kama.kin.rest_keypoints(), np.ones(26), sw)
     th, be_rand, tr = ground_truth(body, frames, rng)
     rows = []
     # (label, noise mm, dropped fraction, shapes): "mean shape" = betas 0 in the ground truth
@@ -230,8 +221,8 @@ def run(body, frames: int, seed: int, iters: int):
         be = be_rand if shaped else np.zeros_like(be_rand)
         kp_gt = np.stack([body.keypoints(th[i], be[i], tr[i])[0] for i in range(frames)])
         kp, conf = add_noise(kp_gt, noise, drop, rng)
-        names = ["KAMA", *(g[0] for g in gs_rows), "KAMA+LM1", f"KAMA+LM{iters}", "KAMA+LM20",
-                 "KAMA+Adam100", "SMPLify-Adam100"]  # fmt: skip
+        names = ["KAMA", "KAMA+LM1", f"KAMA+LM{iters}", "KAMA+LM20", "KAMA+Adam100",
+                 "SMPLify-Adam100"]  # fmt: skip
         res = {k: [] for k in dict.fromkeys(names)}
         tms = {k: [] for k in res}
         for i in range(frames):
@@ -253,15 +244,6 @@ def run(body, frames: int, seed: int, iters: int):
                               kp[i], conf[i], fd)  # fmt: skip
             res["SMPLify-Adam100"].append(s)
             tms["SMPLify-Adam100"].append(t)
-            # the fused KAMA + GS calls, each timed right after a baseline solve, as KAMA is
-            # (after the previous frame's): the same cold caches (timed right after KAMA's own
-            # call, they would find its code and tables warm)
-            for j, (name, sw, rr) in enumerate(gs_rows):
-                if j:
-                    ref.solve_adam(smplify_init(kama, kp[i], conf[i]), fd, 100, lr=0.02)
-                (s, _), t = timed(rr.kama_gs, kama, kp[i], conf[i], sw)
-                res[name].append(s)
-                tms[name].append(t)
         for name in res:
             ms = [
                 metrics(body, (th[i], be[i], tr[i]), res[name][i], with_vertices=(i < 20))
@@ -498,13 +480,12 @@ def report_targets(by: dict, iters: int, stream: bool, sweep=None) -> None:
     for label, r in kp:
         print(f"  exact keypoints <= 2 mm (KP), {label} {r[1]}: {r[2]['kp']:.2f} mm -> "
               f"{_yes(r[2]['kp'] <= 2.0)}")  # fmt: skip
-    for name in ("KAMA+GS1", "KAMA+GS2", "KAMA+GS1 betas fixed", "KAMA+LM1", lm):
+    for name in ("KAMA+LM1", lm):
         r = by[("20 mm", name)]
         gain = 1 - r[2]["mpjpe"] / k20[2]["mpjpe"]
         print(f"  refinement >= 15% better than KAMA alone (MPJPE-24), {name}: {100 * gain:+.0f}% -> "
               f"{_yes(gain >= 0.15)}")  # fmt: skip
-    cand = [("cold " + n, by[("20 mm", n)], base)
-            for n in ("KAMA", "KAMA+GS1", "KAMA+GS2", "KAMA+GS1 betas fixed", "KAMA+LM1", lm)]
+    cand = [("cold " + n, by[("20 mm", n)], base) for n in ("KAMA", "KAMA+LM1", lm)]
     if stream:
         cand.append(("streaming (shape window)", by[("motion, 20 mm", f"stream LM{iters}")], base))
         cand.append(("streaming (shape fixed)",
@@ -515,9 +496,6 @@ def report_targets(by: dict, iters: int, stream: bool, sweep=None) -> None:
         print(f"  {label}: p50 {r[3]:.3f} ms (<= 1 ms: {_yes(r[3] <= 1.0)}); baseline p50 {b[3]:.3f} ms "
               f"-> {ratio:.1f}x (>= 30x: {_yes(ratio >= 30)}) at MPJPE-24 {r[2]['mpjpe']:.1f} vs "
               f"{b[2]['mpjpe']:.1f} mm (equal or better: {_yes(ok_err)})")  # fmt: skip
-    for n in ("KAMA+GS1", "KAMA+GS2", "KAMA+GS1 betas fixed"):  # load-independent: same run
-        r = by[("20 mm", n)]
-        print(f"  {n}: p50 {r[3] / k20[3]:.2f}x KAMA alone's (same run, same cold caches)")
     if sweep:
         r = by[("20 mm", lm)]
         print(f"  at equal error (the baseline run until its MPJPE-24 <= {lm}'s {r[2]['mpjpe']:.1f} mm):")

@@ -1,4 +1,4 @@
-"""Fused solvers: a whole Levenberg-Marquardt, Adam or Gauss-Seidel solve of the refinement in one compiled call.
+"""Fused solvers: a whole Levenberg-Marquardt or Adam solve of the refinement in one compiled call.
 
 The reference path (:meth:`Refiner.solve_lm_reference`, :meth:`Refiner.solve_adam_reference`)
 is a Python loop over compiled pieces (forward kinematics, prior, normal equations, LAPACK);
@@ -24,12 +24,7 @@ and builds the dense 78 x 86 data Jacobian. Here everything one solve needs runs
   another iteration follows; the limit correction's re-solve refactors the damped system
   only from its first changed column.
 
-A third solver, block Gauss-Seidel (:func:`gs_solve`, :func:`kama_gs` with KAMA in the same
-call), forms no H at all: one forward sweep over the joints' 3x3 blocks, the betas, scale
-and translation on the damped normal equations needs each block's own J_b^T W J_b and a
-running J step per keypoint (:func:`_gs_sweep`, :func:`_evaluate` with ``mode`` 3).
-
-Tests compare the solvers with the reference ones and :func:`evaluate` with
+Tests compare both solvers with the reference ones and :func:`evaluate` with
 :meth:`Refiner.evaluate` and finite differences (tests/test_fitting_fused.py).
 """
 
@@ -39,11 +34,10 @@ import numba
 import numpy as np
 
 from mocapd.fitting._jit import njit
-from mocapd.fitting.kama import _kama_kernel, _sanitize_kernel
-from mocapd.fitting.kinematics import _cp1, _cp2, _exp_jr_kernel
+from mocapd.fitting.kinematics import _cp2, _exp_jr_kernel
 from mocapd.fitting.prior import _limit_kernel
 
-__all__ = ["build_tables", "evaluate", "lm_solve", "adam_solve", "gs_solve", "kama_gs"]
+__all__ = ["build_tables", "evaluate", "lm_solve", "adam_solve"]
 
 _NT = 72
 
@@ -75,13 +69,6 @@ def build_tables(kin, prior, fit_shape: bool, free: np.ndarray) -> tuple[np.ndar
         cbs = sorted((i for (kk, _a), i in ka.items() if kk == k), key=lambda i: kin.combo_a[i])
         kc_cb.extend(cbs)
         kc_ptr[k + 1] = len(kc_cb)
-    # (joint -> its (keypoint, joint) combinations) CSR and each combination's keypoint: the
-    # Gauss-Seidel sweep's joint blocks (:func:`_gs_sweep`)
-    jc_ptr = np.zeros(25, dtype=np.int64)
-    np.add.at(jc_ptr, kin.combo_a + 1, 1)
-    jc_ptr = np.cumsum(jc_ptr)
-    jc_cb = np.argsort(kin.combo_a, kind="stable")
-    ck = np.asarray(kin.combo_k, dtype=np.int64)
     n3 = 24 * 3
     base, lin = kin._shape_base, kin._shape_lin
     pp = kin._p_pose2
@@ -90,7 +77,7 @@ def build_tables(kin, prior, fit_shape: bool, free: np.ndarray) -> tuple[np.ndar
            pp.shape[1], int(bool(fit_shape))]  # fmt: skip
     ti = np.concatenate([
         np.array(hdr), kin.parents, kin._perm, kin.j_idx, kin.kp_idx, pc_ptr, np.array(pc_cb),
-        kin.combo_a, kc_ptr, np.array(kc_cb), prior._perm_rows.ravel(), free, jc_ptr, jc_cb, ck,
+        kin.combo_a, kc_ptr, np.array(kc_cb), prior._perm_rows.ravel(), free,
     ]).astype(np.int64)  # fmt: skip
     tf = np.concatenate([
         kin.c, pp.ravel(), kin.dO.ravel(), kin.dq.ravel(), base[n3 : 2 * n3], lin[n3 : 2 * n3].ravel(),
@@ -104,7 +91,7 @@ def build_tables(kin, prior, fit_shape: bool, free: np.ndarray) -> tuple[np.ndar
 def _tables(ti, tf):
     """(ti, tf) -> the tables as views: (parents, order, j_idx, kp_idx, c, p_pose, dO, dq,
     o_base, o_lin, q_base, q_lin, pc_ptr, pc_cb, combo_a, kc_ptr, kc_cb, perm, lo_t, hi_t, Ap,
-    An, w_limit, w_rest, fit_shape, free, jc_ptr, jc_cb, ck)."""
+    An, w_limit, w_rest, fit_shape, free)."""
     N, nb, nka, npc, nfree, ppr, ppc = ti[0], ti[1], ti[2], ti[3], ti[4], ti[5], ti[6]
     fit_shape = ti[7] != 0
     o = _HDR
@@ -129,12 +116,6 @@ def _tables(ti, tf):
     perm = ti[o : o + 69].reshape(23, 3)
     o += 69
     free = ti[o : o + nfree]
-    o += nfree
-    jc_ptr = ti[o : o + 25]
-    o += 25
-    jc_cb = ti[o : o + nka]
-    o += nka
-    ck = ti[o : o + nka]
     f = 0
     c = tf[f : f + N]
     f += N
@@ -162,7 +143,7 @@ def _tables(ti, tf):
     f += 46
     return (parents, order, j_idx, kp_idx, c, p_pose, dO, dq, o_base, o_lin, q_base, q_lin,
             pc_ptr, pc_cb, combo_a, kc_ptr, kc_cb, perm, lo_t, hi_t, Ap, An, tf[f], tf[f + 1],
-            fit_shape, free, jc_ptr, jc_cb, ck)  # fmt: skip
+            fit_shape, free)  # fmt: skip
 
 
 _VIEW = 9 + 9 + 3 + 52 + 26  # one view in the packed view array: K, R, t, uv (26, 2), conf (26,)
@@ -272,228 +253,9 @@ def _add_jtb(H, Jk, Bk, cols, nc):
 
 
 @njit
-def _shape_jac(G, dO, dq, order, parents, j_idx, kp_idx, c, used, nb, fit_shape):
-    """d kp_k / d beta of the used keypoints in model space (26, 3, nb) (unscaled; (0, 3,
-    nb) when the shape is not fitted): kp_k = sum_n G_i q_n + c_n gj_i, with dq_n and
-    dg_i = sum_{a anc i} G_p(a) dO_a."""
-    if not fit_shape:
-        return np.zeros((0, 3, nb))
-    Jb = np.zeros((26, 3, nb))
-    dg = np.empty((24, 3, nb))
-    for jj in range(24):
-        j = order[jj]
-        p = parents[j]
-        if p < 0:
-            _cp2(dg[j], dO[j])
-        else:
-            for r in range(3):
-                g0, g1, g2 = G[p, r, 0], G[p, r, 1], G[p, r, 2]
-                for bb in range(nb):
-                    dg[j, r, bb] = dg[p, r, bb] + (g0 * dO[j, 0, bb] + g1 * dO[j, 1, bb]
-                                                   + g2 * dO[j, 2, bb])  # fmt: skip
-    for n in range(j_idx.shape[0]):
-        k = kp_idx[n]
-        if not used[k]:
-            continue
-        i = j_idx[n]
-        cn = c[n]
-        g00, g01, g02 = G[i, 0, 0], G[i, 0, 1], G[i, 0, 2]
-        g10, g11, g12 = G[i, 1, 0], G[i, 1, 1], G[i, 1, 2]
-        g20, g21, g22 = G[i, 2, 0], G[i, 2, 1], G[i, 2, 2]
-        for bb in range(nb):  # the three rows together: dq loaded once (~20 % faster)
-            q0, q1, q2 = dq[n, 0, bb], dq[n, 1, bb], dq[n, 2, bb]
-            Jb[k, 0, bb] += g00 * q0 + g01 * q1 + g02 * q2 + cn * dg[i, 0, bb]
-            Jb[k, 1, bb] += g10 * q0 + g11 * q1 + g12 * q2 + cn * dg[i, 1, bb]
-            Jb[k, 2, bb] += g20 * q0 + g21 * q1 + g22 * q2 + cn * dg[i, 2, bb]
-    return Jb
-
-
-@njit
-def _block_step(A, r, lam, d):
-    """d = -(A, its diagonal x (1 + lam) + 1e-9)^-1 r for one Gauss-Seidel block (A (m, m)
-    symmetric, overwritten by its factor); d = 0 where A is not positive definite."""
-    m = A.shape[0]
-    for i in range(m):
-        A[i, i] = A[i, i] * (1.0 + lam) + 1e-9
-        d[i] = -r[i]
-    _x, ok = _cholesky_solve(A, d, 0)
-    if not ok:
-        for i in range(m):
-            d[i] = 0.0
-
-
-@njit
-def _gs_sweep(x, step, lam, max_step, s, kp, W, e, used, lever, Mw, Jb, jc_ptr, jc_cb, ck, order,
-              free, fit_shape, nb, w_pose, w_rest, pg, Hl, act, pdb, prec, temporal, w_temp,
-              th_prev):  # fmt: skip
-    """One forward block Gauss-Seidel sweep on the damped normal equations (H + lam diag H)
-    step = -g at x, into step (n,): the free joints' 3x3 blocks parents first, then the
-    betas, then scale and translation; each block solved with the steps of the blocks before
-    it (the others 0), a joint's block capped at max_step. H is never formed: block b needs
-    only its own sum_k J_kb^T W_k J_kb (+ its prior terms, block-diagonal in this partition)
-    and the running u_k = sum_{c before b} J_kc step_c of each keypoint, since
-    H_bc step_c = sum_k J_kb^T W_k J_kc step_c. A joint a's block in world space:
-    J_ka = -s [L_ka]x Mw_a (L the lever of keypoint k about a), so sum_k J_ka^T W_k J_ka =
-    s^2 Mw_a^T (sum_k [L]x^T W_k [L]x) Mw_a, its right side s Mw_a^T sum_k L x (e_k + W_k u_k),
-    and u_k += s (Mw_a step_a) x L. (Mw = G Jr; W_k, e_k the keypoint's data weights and
-    J-space residual; Jb the shape Jacobian of :func:`_shape_jac`.)"""
-    n = step.shape[0]
-    for i in range(n):
-        step[i] = 0.0
-    u = np.zeros((26, 3))
-    A = np.empty((3, 3))
-    r = np.empty(3)
-    d = np.empty(3)
-    free_j = np.zeros(24, dtype=np.bool_)
-    for i in range(free.shape[0]):
-        if free[i] < _NT:
-            free_j[free[i] // 3] = True
-    s2 = s * s
-    for jj in range(24):
-        a = order[jj]
-        if not free_j[a]:
-            continue
-        c00 = c01 = c02 = c11 = c12 = c22 = 0.0
-        y0 = y1 = y2 = 0.0
-        for ci in range(jc_ptr[a], jc_ptr[a + 1]):
-            cb = jc_cb[ci]
-            k = ck[cb]
-            if not used[k]:
-                continue
-            L0, L1, L2 = lever[cb, 0], lever[cb, 1], lever[cb, 2]
-            w00, w01, w02 = W[k, 0, 0], W[k, 0, 1], W[k, 0, 2]
-            w11, w12, w22 = W[k, 1, 1], W[k, 1, 2], W[k, 2, 2]
-            u0, u1, u2 = u[k, 0], u[k, 1], u[k, 2]
-            v0 = e[k, 0] + w00 * u0 + w01 * u1 + w02 * u2
-            v1 = e[k, 1] + w01 * u0 + w11 * u1 + w12 * u2
-            v2 = e[k, 2] + w02 * u0 + w12 * u1 + w22 * u2
-            y0 += L1 * v2 - L2 * v1  # L x v
-            y1 += L2 * v0 - L0 * v2
-            y2 += L0 * v1 - L1 * v0
-            # Q = W P with P = [L]x = [[0, -L2, L1], [L2, 0, -L0], [-L1, L0, 0]]; C += P^T Q
-            # (C's upper triangle: Q's first column's first entry is not needed)
-            q01 = w02 * L0 - w00 * L2
-            q02 = w00 * L1 - w01 * L0
-            q10 = w11 * L2 - w12 * L1
-            q11 = w12 * L0 - w01 * L2
-            q12 = w01 * L1 - w11 * L0
-            q20 = w12 * L2 - w22 * L1
-            q21 = w22 * L0 - w02 * L2
-            q22 = w02 * L1 - w12 * L0
-            c00 += L2 * q10 - L1 * q20
-            c01 += L2 * q11 - L1 * q21
-            c02 += L2 * q12 - L1 * q22
-            c11 += L0 * q21 - L2 * q01
-            c12 += L0 * q22 - L2 * q02
-            c22 += L1 * q02 - L0 * q12
-        for i in range(3):  # A = s^2 Mw^T C Mw, r = s Mw^T y
-            m0, m1, m2 = Mw[a, 0, i], Mw[a, 1, i], Mw[a, 2, i]
-            r[i] = s * (m0 * y0 + m1 * y1 + m2 * y2)
-            b0 = c00 * m0 + c01 * m1 + c02 * m2
-            b1 = c01 * m0 + c11 * m1 + c12 * m2
-            b2 = c02 * m0 + c12 * m1 + c22 * m2
-            for j in range(3):
-                A[j, i] = s2 * (Mw[a, 0, j] * b0 + Mw[a, 1, j] * b1 + Mw[a, 2, j] * b2)
-        if w_pose > 0 and a > 0:
-            for cc in range(3):
-                r[cc] += w_pose * pg[a, cc]
-                A[cc, cc] += w_pose * w_rest
-                if act[a - 1]:
-                    for c2 in range(3):
-                        A[cc, c2] += w_pose * Hl[a - 1, cc, c2]
-        if temporal:
-            for cc in range(3):
-                r[cc] += w_temp * (x[3 * a + cc] - th_prev[3 * a + cc])
-                A[cc, cc] += w_temp
-        _block_step(A, r, lam, d)
-        nrm = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-        if nrm > max_step:
-            f = max_step / nrm
-            for cc in range(3):
-                d[cc] *= f
-        for cc in range(3):
-            step[3 * a + cc] = d[cc]
-        wd0 = s * (Mw[a, 0, 0] * d[0] + Mw[a, 0, 1] * d[1] + Mw[a, 0, 2] * d[2])
-        wd1 = s * (Mw[a, 1, 0] * d[0] + Mw[a, 1, 1] * d[1] + Mw[a, 1, 2] * d[2])
-        wd2 = s * (Mw[a, 2, 0] * d[0] + Mw[a, 2, 1] * d[1] + Mw[a, 2, 2] * d[2])
-        for ci in range(jc_ptr[a], jc_ptr[a + 1]):
-            cb = jc_cb[ci]
-            k = ck[cb]
-            if used[k]:
-                L0, L1, L2 = lever[cb, 0], lever[cb, 1], lever[cb, 2]
-                u[k, 0] += wd1 * L2 - wd2 * L1
-                u[k, 1] += wd2 * L0 - wd0 * L2
-                u[k, 2] += wd0 * L1 - wd1 * L0
-    nbf = nb if fit_shape else 0
-    if fit_shape:  # the betas: J_kb = s Jb_k
-        Ab = np.zeros((nb, nb))
-        rb = np.zeros(nb)
-        db = np.empty(nb)
-        Bb = np.empty((3, nb))
-        v = np.empty(3)
-        for k in range(26):
-            if not used[k]:
-                continue
-            u0, u1, u2 = u[k, 0], u[k, 1], u[k, 2]
-            for rr in range(3):
-                v[rr] = e[k, rr] + W[k, rr, 0] * u0 + W[k, rr, 1] * u1 + W[k, rr, 2] * u2
-                for bb in range(nb):
-                    Bb[rr, bb] = s * (W[k, rr, 0] * Jb[k, 0, bb] + W[k, rr, 1] * Jb[k, 1, bb]
-                                      + W[k, rr, 2] * Jb[k, 2, bb])  # fmt: skip
-            for i in range(nb):
-                j0, j1, j2 = s * Jb[k, 0, i], s * Jb[k, 1, i], s * Jb[k, 2, i]
-                rb[i] += j0 * v[0] + j1 * v[1] + j2 * v[2]
-                for j in range(i, nb):
-                    Ab[i, j] += j0 * Bb[0, j] + j1 * Bb[1, j] + j2 * Bb[2, j]
-        for i in range(nb):
-            rb[i] += pdb[i]
-            for j in range(nb):
-                if j < i:
-                    Ab[i, j] = Ab[j, i]
-                Ab[i, j] += prec[i, j]
-        _block_step(Ab, rb, lam, db)
-        for bb in range(nb):
-            step[_NT + bb] = db[bb]
-        for k in range(26):
-            if used[k]:
-                for rr in range(3):
-                    vv = 0.0
-                    for bb in range(nb):
-                        vv += Jb[k, rr, bb] * db[bb]
-                    u[k, rr] += s * vv
-    # scale and translation: J_k = [kp_k | I]
-    A4 = np.zeros((4, 4))
-    r4 = np.zeros(4)
-    d4 = np.empty(4)
-    wk = np.empty(3)
-    for k in range(26):
-        if not used[k]:
-            continue
-        u0, u1, u2 = u[k, 0], u[k, 1], u[k, 2]
-        for rr in range(3):
-            v_ = e[k, rr] + W[k, rr, 0] * u0 + W[k, rr, 1] * u1 + W[k, rr, 2] * u2
-            r4[0] += kp[k, rr] * v_
-            r4[1 + rr] += v_
-            wk[rr] = W[k, rr, 0] * kp[k, 0] + W[k, rr, 1] * kp[k, 1] + W[k, rr, 2] * kp[k, 2]
-        A4[0, 0] += kp[k, 0] * wk[0] + kp[k, 1] * wk[1] + kp[k, 2] * wk[2]
-        for i in range(3):
-            A4[0, 1 + i] += wk[i]
-            for j in range(i, 3):
-                A4[1 + i, 1 + j] += W[k, i, j]
-    for i in range(4):
-        for j in range(i):
-            A4[i, j] = A4[j, i]
-    _block_step(A4, r4, lam, d4)
-    for i in range(4):
-        step[_NT + nbf + i] = d4[i]
-
-
-@njit
-def _evaluate(x, mode, fr, H, g, kp_out, gj_out, lam, max_step):
+def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
     """Cost of the refinement at x; mode 0: cost only, 1: + g = J^T r (H untouched),
-    2: + H = J^T J (damping-free normal equations, all terms), 3: g = the step of one block
-    Gauss-Seidel sweep on the normal equations damped by lam, each joint's block capped at
-    max_step (:func:`_gs_sweep`; H untouched; lam and max_step unused otherwise). ``fr`` = (tabs, bfix, X, wq3,
+    2: + H = J^T J (damping-free normal equations, all terms). ``fr`` = (tabs, bfix, X, wq3,
     has3, Ks, Rs, ts, uvs, vconf, w_2d, w_pose, mu, prec, w_temp, th_prev, temporal): the
     Refiner's tables and the frame's data. kp_out (26, 3), gj_out (24, 3): model-space
     keypoints and joints at x. -> (cost, prior active (23,) bool)."""
@@ -501,7 +263,7 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out, lam, max_step):
      temporal) = fr  # fmt: skip
     (parents, order, j_idx, kp_idx, c, p_pose, dO, dq, o_base, o_lin, q_base, q_lin, pc_ptr,
      pc_cb, combo_a, kc_ptr, kc_cb, perm, lo_t, hi_t, Ap, An, w_limit, w_rest, fit_shape,
-     free, jc_ptr, jc_cb, ck) = tabs  # fmt: skip
+     free) = tabs  # fmt: skip
     nb = dO.shape[2]
     nbf = nb if fit_shape else 0
     i_s = _NT + nbf
@@ -629,12 +391,6 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out, lam, max_step):
             lever[cb, 0] += t0 - cn * gj[a, 0]
             lever[cb, 1] += t1 - cn * gj[a, 1]
             lever[cb, 2] += t2 - cn * gj[a, 2]
-    if mode == 3:
-        Jb = _shape_jac(G, dO, dq, order, parents, j_idx, kp_idx, c, used, nb, fit_shape)
-        _gs_sweep(x, g, lam, max_step, s, kp, W, e, used, lever, Mw, Jb, jc_ptr, jc_cb, ck,
-                  order, free, fit_shape, nb, w_pose, w_rest, pg, Hl, act,
-                  pdb if fit_shape else np.zeros(0), prec, temporal, w_temp, th_prev)  # fmt: skip
-        return cost, act
     if mode == 1:
         # gradient only: pose by levers, s and t directly, betas in reverse mode
         for k in range(26):
@@ -695,7 +451,34 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out, lam, max_step):
         Jk = np.empty((3, ncol_max))
         Bk = np.empty((3, ncol_max))
         cols = np.empty(ncol_max, dtype=np.int64)
-        Jb = _shape_jac(G, dO, dq, order, parents, j_idx, kp_idx, c, used, nb, fit_shape)
+        Jb = np.zeros((26 if fit_shape else 0, 3, nb))
+        if fit_shape:
+            dg = np.empty((24, 3, nb))
+            for jj in range(24):
+                j = order[jj]
+                p = parents[j]
+                if p < 0:
+                    _cp2(dg[j], dO[j])
+                else:
+                    for r in range(3):
+                        g0, g1, g2 = G[p, r, 0], G[p, r, 1], G[p, r, 2]
+                        for bb in range(nb):
+                            dg[j, r, bb] = dg[p, r, bb] + (g0 * dO[j, 0, bb] + g1 * dO[j, 1, bb]
+                                                           + g2 * dO[j, 2, bb])  # fmt: skip
+            for n in range(npair):
+                k = kp_idx[n]
+                if not used[k]:
+                    continue
+                i = j_idx[n]
+                cn = c[n]
+                g00, g01, g02 = G[i, 0, 0], G[i, 0, 1], G[i, 0, 2]
+                g10, g11, g12 = G[i, 1, 0], G[i, 1, 1], G[i, 1, 2]
+                g20, g21, g22 = G[i, 2, 0], G[i, 2, 1], G[i, 2, 2]
+                for bb in range(nb):  # the three rows together: dq loaded once (~20 % faster)
+                    q0, q1, q2 = dq[n, 0, bb], dq[n, 1, bb], dq[n, 2, bb]
+                    Jb[k, 0, bb] += g00 * q0 + g01 * q1 + g02 * q2 + cn * dg[i, 0, bb]
+                    Jb[k, 1, bb] += g10 * q0 + g11 * q1 + g12 * q2 + cn * dg[i, 1, bb]
+                    Jb[k, 2, bb] += g20 * q0 + g21 * q1 + g22 * q2 + cn * dg[i, 2, bb]
         for i in range(n_params):
             for j in range(n_params):
                 H[i, j] = 0.0
@@ -998,7 +781,7 @@ def lm_solve(x0, ti, tf, fx, fv, iters, lam, max_step, tol, info):
     acc = 0
     active = np.zeros(23, dtype=np.bool_)
     while True:
-        ce, act_e = _evaluate(xe, mode, a, H, g, kp_n, gj_n, 0.0, 0.0)
+        ce, act_e = _evaluate(xe, mode, a, H, g, kp_n, gj_n)
         if phase == 3:
             break
         if phase == 0:
@@ -1080,7 +863,7 @@ def adam_solve(x0, ti, tf, fx, fv, iters, lrv, beta1, beta2, free_mask):
     b1p = 1.0
     b2p = 1.0
     for i in range(iters + 1):  # the last pass: the final cost (one _evaluate call site)
-        cost, _act = _evaluate(x, 1 if i < iters else 0, a, H, g, kp, gj, 0.0, 0.0)
+        cost, _act = _evaluate(x, 1 if i < iters else 0, a, H, g, kp, gj)
         if i == 0:
             c0 = cost
         if cost < best or i == 0:
@@ -1109,82 +892,6 @@ def adam_solve(x0, ti, tf, fx, fv, iters, lrv, beta1, beta2, free_mask):
 
 
 @njit
-def gs_solve(x0, ti, tf, fx, fv, sweeps, lam, max_step):
-    """Block Gauss-Seidel from x0: ``sweeps`` times one sweep (:func:`_gs_sweep`) on the damped
-    normal equations at the current point and its step taken, while each lowers the cost (a
-    sweep that raises it is undone and the solve stops: never returned worse than x0); the
-    cost at the last point is evaluated for that check. -> (x, cost0, cost, accepted sweeps,
-    kp (26, 3), joints (24, 3)) of the returned state."""
-    n = x0.shape[0]
-    H = np.empty((0, 0))
-    step = np.empty(n)
-    kp = np.empty((26, 3))
-    gj = np.empty((24, 3))
-    kpb = np.empty((26, 3))
-    gjb = np.empty((24, 3))
-    a = _frame(ti, tf, fx, fv)
-    x = x0.copy()
-    xb = x0.copy()
-    i_s = n - 4
-    c0 = 0.0
-    cost = 0.0
-    acc = 0
-    for it in range(sweeps + 1):  # one _evaluate call site: a sweep at each point, the last cost only
-        ce, _act = _evaluate(x, 3 if it < sweeps else 0, a, H, step, kp, gj, lam, max_step)
-        if it == 0:
-            c0 = ce
-        elif not ce < cost:  # the last sweep raised the cost: its start is returned
-            _cp1(x, xb)
-            break
-        else:
-            acc += 1
-        cost = ce
-        _cp2(kpb, kp)
-        _cp2(gjb, gj)
-        if it == sweeps:
-            break
-        _cp1(xb, x)
-        for i in range(n):
-            x[i] += step[i]
-        x[i_s] = max(x[i_s], 1e-3)
-    return x, c0, cost, acc, kpb, gjb
-
-
-@njit
-def kama_gs(kp3d, conf, min_conf, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, fill_idx, oc_joint,
-            oc_stage, alt_ptr, alt_pts, alt_diff, hinge, hinge_axis, stage_kab, split, s_lo,
-            s_hi, use_hinge, ti, tf, fx, fv, w_3d, sweeps, lam, max_step):  # fmt: skip
-    """KAMA (``kama._kama_kernel``, the mean shape's rest keypoints Xbar) and :func:`gs_solve`
-    from its pose (betas 0) in one call, on the sanitised keypoints with L3D weights
-    ``w_3d c_k`` (what :meth:`Refiner.solve_gs` gets from a FrameData of them). fx, fv: a
-    frame's packed data (:func:`pack_frame`) whose keypoints and L3D weights are filled in
-    here (a copy). -> gs_solve's tuple."""
-    aa, s, t, _kpm, _det = _kama_kernel(kp3d, conf, min_conf, Xbar, o, q, fk, kab_joint,
-                                        kab_idx, kab_w, fill_idx, oc_joint, oc_stage, alt_ptr,
-                                        alt_pts, alt_diff, hinge, hinge_axis, stage_kab, split,
-                                        s_lo, s_hi, use_hinge)  # fmt: skip
-    X, c = _sanitize_kernel(kp3d, conf, min_conf)
-    nb = ti[1]
-    f = fx.copy()
-    any3 = False
-    for k in range(26):
-        for r in range(3):
-            f[3 * k + r] = X[k, r]
-        f[78 + k] = np.sqrt(w_3d * c[k]) if c[k] > 0 else 0.0
-        any3 = any3 or c[k] > 0
-    f[176 + nb] = 1.0 if (any3 and w_3d > 0) else 0.0
-    n = _NT + (nb if ti[7] != 0 else 0) + 4
-    x0 = np.zeros(n)
-    for j in range(24):
-        for r in range(3):
-            x0[3 * j + r] = aa[j, r]
-    x0[n - 4] = s
-    for r in range(3):
-        x0[n - 3 + r] = t[r]
-    return gs_solve(x0, ti, tf, f, fv, sweeps, lam, max_step)
-
-
-@njit
 def evaluate(x, mode, ti, tf, fx, fv):
     """:func:`_evaluate` as one call (for the tests): -> (cost, H, g, kp, joints)."""
     n = x.shape[0]
@@ -1192,7 +899,7 @@ def evaluate(x, mode, ti, tf, fx, fv):
     g = np.zeros(n)
     kp = np.empty((26, 3))
     gj = np.empty((24, 3))
-    cost, _act = _evaluate(x, mode, _frame(ti, tf, fx, fv), H, g, kp, gj, 0.0, 0.0)
+    cost, _act = _evaluate(x, mode, _frame(ti, tf, fx, fv), H, g, kp, gj)
     return cost, H, g, kp, gj
 
 

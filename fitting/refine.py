@@ -299,7 +299,6 @@ class Refiner:
         self._any_frozen = not bool(free.all())
         self._free_mask = free
         self._shape_prec = self.w_shape * np.eye(self.nb)
-        self._cold = None  # kama_gs's frame template (fx, fv): packed once
         self._tabs = _fused.build_tables(self.kin, self.prior, self.fit_shape, self.free)
         self._no_views = (np.zeros((0, 3, 3)), np.zeros((0, 3, 3)), np.zeros((0, 3)),
                           np.zeros((0, N_KP, 2)), np.zeros((0, N_KP)))  # fmt: skip
@@ -312,12 +311,11 @@ class Refiner:
         its disk cache, on a first call: not on a live frame); leaves no state behind.
 
         ``solver``: "lm" (:func:`_fused.lm_solve`), "adam" (:func:`_fused.adam_solve`, and
-        lm_solve, which computes the shape information), "gs" (:func:`_fused.gs_solve`, and
-        lm_solve) or "all" (lm and adam). The
+        lm_solve, which computes the shape information) or "all" (both). The
         reference paths (``*_reference``, :meth:`evaluate`) are never warmed: they compile
         on their first call (tests, tools)."""
-        if solver not in ("lm", "adam", "gs", "all"):
-            raise ValueError(f"solver must be 'lm', 'adam', 'gs' or 'all', not {solver!r}")
+        if solver not in ("lm", "adam", "all"):
+            raise ValueError(f"solver must be 'lm', 'adam' or 'all', not {solver!r}")
         fd = FrameData(np.zeros((N_KP, 3)), np.ones(N_KP))
         x = self.pack(FitState(np.full((N_JOINTS, 3), 0.1), np.zeros(self.nb), 1.0, np.zeros(3)))
         st = self.unpack(x)
@@ -325,8 +323,6 @@ class Refiner:
         self.solve_lm(st, fd, iters=1, info=True)
         if solver in ("adam", "all"):
             self.solve_adam(st, fd, iters=1)
-        if solver == "gs":
-            self.solve_gs(st, fd, sweeps=1)
         self._last_fk = self._last_eval = None
         self.last_fk = self.last_info = None
 
@@ -596,84 +592,6 @@ class Refiner:
                                                 self._free_mask.astype(np.float64))  # fmt: skip
         self.last_fk = FKState(None, None, gj, kp)
         return self.unpack(x, bf), RefineInfo(iters, c0, cost, iters)
-
-    def solve_gs(self, init: FitState, fd: FrameData, sweeps: int = 1, lam: float = 1e-2,
-                 max_step: float = 0.3):  # fmt: skip
-        """Block Gauss-Seidel from ``init`` (:meth:`solve_gs_reference`'s algorithm as one
-        compiled call, :func:`mocapd.fitting._fused.gs_solve`: no J^T J, no Cholesky of the
-        whole system, about two gradients' work a sweep); returns (FitState, RefineInfo)."""
-        x0 = self.pack(init)
-        bf = init.betas
-        x, c0, cost, acc, kp, gj = _fused.gs_solve(x0, *self._fused_args(fd, bf), int(sweeps),
-                                                   float(lam), float(max_step))  # fmt: skip
-        self.last_fk = FKState(None, None, gj, kp)
-        return self.unpack(x, bf), RefineInfo(sweeps, c0, cost, acc)
-
-    def kama_gs(self, kama, kp3d, conf, sweeps: int = 1, lam: float = 1e-2,
-                max_step: float = 0.3, min_conf: float = 0.0):  # fmt: skip
-        """KAMA (mean shape) and :meth:`solve_gs` from its pose in one compiled call
-        (:func:`mocapd.fitting._fused.kama_gs`), on the frame's 26 keypoints alone (L3D, the
-        priors; no views, no temporal term): the same result as ``kama(kp3d, conf)`` then
-        ``solve_gs`` on a FrameData of the sanitised keypoints. ``kama``: a
-        :class:`~mocapd.fitting.kama.Kama` of this Refiner's body model. -> (FitState,
-        RefineInfo)."""
-        c = self._cold
-        if c is None:
-            z = np.zeros(self.nb)
-            c = self._cold = _fused.pack_frame(np.zeros((N_KP, 3)), np.zeros(N_KP), True,
-                                               self._no_views, self.w_2d, self.w_pose, z,
-                                               self._shape_prec, self.w_temporal, np.zeros(_NT),
-                                               False, z)  # fmt: skip
-        sh, Xbar = kama._shape(None)
-        x, c0, cost, acc, kp, gj = _fused.kama_gs(
-            carray(np.reshape(kp3d, (N_KP, 3))), carray(np.reshape(conf, (N_KP,))),
-            float(min_conf), Xbar, sh.o, sh.q, kama._fk_tabs, *kama._ktabs, kama.hinge_twist,
-            *self._tabs, c[0], c[1], self.w_3d, int(sweeps), float(lam), float(max_step),
-        )  # fmt: skip
-        self.last_fk = FKState(None, None, gj, kp)
-        return self.unpack(x), RefineInfo(sweeps, c0, cost, acc)
-
-    def solve_gs_reference(self, init: FitState, fd: FrameData, sweeps: int = 1,
-                           lam: float = 1e-2, max_step: float = 0.3):  # fmt: skip
-        """:meth:`solve_gs` on the dense normal equations of :meth:`evaluate` (the tests'
-        reference): per sweep, blocks in turn (the free joints parents first, the betas,
-        scale and translation) ``(H_bb, diagonal x (1 + lam)) d_b = -(g_b + H_b,: d)`` with
-        the steps found so far in d (the rest 0), a joint's d_b capped at ``max_step``; a
-        sweep that does not lower the cost is undone and the solve stops."""
-        x = self.pack(init)
-        bf = init.betas
-        nbf = self.nb if self.fit_shape else 0
-        free_j = [j for j in self.kin._perm if 3 * j in set(self.free.tolist())]
-        blocks = [np.arange(3 * j, 3 * j + 3) for j in free_j]
-        if nbf:
-            blocks.append(np.arange(_NT, _NT + nbf))
-        blocks.append(np.arange(self._i_s, self._i_s + 4))
-        cost, H, g = self.evaluate(x, fd, bf)
-        c0, acc = cost, 0
-        fk = self._last_fk
-        for it in range(sweeps):
-            d = np.zeros(self.n_params)
-            for bi, b in enumerate(blocks):
-                A = H[np.ix_(b, b)].copy()
-                A.flat[:: b.size + 1] *= 1.0 + lam
-                A.flat[:: b.size + 1] += 1e-9
-                db = -np.linalg.solve(A, g[b] + H[b] @ d)
-                if bi < len(free_j):
-                    m = np.linalg.norm(db)
-                    if m > max_step:
-                        db *= max_step / m
-                d[b] = db
-            xn = x + d
-            xn[self._i_s] = max(xn[self._i_s], 1e-3)
-            last = it == sweeps - 1
-            cn, Hn, gn = self.evaluate(xn, fd, bf, jac=not last)
-            if not cn < cost:
-                break
-            x, cost, H, g = xn, cn, Hn, gn
-            fk = self._last_fk
-            acc += 1
-        self.last_fk = fk
-        return self.unpack(x, bf), RefineInfo(sweeps, c0, cost, acc)
 
     def solve_lm_reference(self, init: FitState, fd: FrameData, iters: int = 5, lam: float = 1e-2,
                            max_step: float = 0.3, tol: float = 0.0):  # fmt: skip
