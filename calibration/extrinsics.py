@@ -39,6 +39,7 @@ from mocapd.calibration.intrinsics import (
     detect_board_or_none,
     iter_images,
 )
+from mocapd.drivers.cameras.cv2_capture import list_images
 
 log = logging.getLogger(__name__)
 
@@ -148,8 +149,7 @@ def detect_views(board: Board, sources: Mapping[str, Sequence[str | Path]], prog
             # images and videos only, as iter_images takes a folder: another file (.DS_Store,
             # notes.txt) would take a frame's slot and pair every later image with the others'
             # next frame
-            files = sorted(q for q in files[0].iterdir()
-                           if q.is_file() and q.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES)
+            files = list_images(files[0], tuple(IMAGE_SUFFIXES | VIDEO_SUFFIXES))  # (natural order)
         dets: dict[object, BoardDetection] = {}
         items = list(enumerate(files))
         for i, f in _progress(items, len(items), f"detecting board ({cam})", progress):

@@ -275,8 +275,8 @@ def iter_images(sources: Sequence[str | Path], every_s: float = 0.5, max_video_f
     for src in sources:
         p = Path(src)
         if p.is_dir():
-            yield from iter_images(sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES | VIDEO_SUFFIXES),
-                                   every_s, max_video_frames)
+            yield from iter_images(cv2_capture.list_images(p, tuple(IMAGE_SUFFIXES | VIDEO_SUFFIXES)),
+                                   every_s, max_video_frames)  # (natural order, as every folder reader)
         elif p.suffix.lower() in VIDEO_SUFFIXES:
             yield from _iter_video(p, every_s, max_video_frames)
         else:

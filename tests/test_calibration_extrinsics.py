@@ -212,6 +212,23 @@ def test_cli_extrinsics_folder_with_a_stray_file_keeps_frames_in_step(tmp_path):
         assert mm < 15 and deg < 0.5, (n, mm, deg)
 
 
+def test_cli_extrinsics_folders_pair_frames_in_natural_name_order(tmp_path):
+    """Folders were sorted as text: a camera whose frames are named ``frame5`` .. ``frame10``
+    (ffmpeg's unpadded %d) read frame10 first and paired it with the others' first image."""
+    from mocapd.daemon.cli import main
+
+    cams, args, intr = rendered_rig(tmp_path, "charuco", (6, 4))
+    for f in sorted((tmp_path / "c1").iterdir()):
+        f.rename(f.with_name(f"frame{int(f.stem) + 5}.png"))
+    out = tmp_path / "rig.toml"
+    rc = main(["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", "charuco",
+               "--corners", "6x4", "--square-mm", "50", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    got = load_calibration(out)
+    for n, (mm, deg) in relative_errors(cams, got).items():
+        assert mm < 15 and deg < 0.5, (n, mm, deg)
+
+
 def test_cli_extrinsics_names_a_camera_that_never_saw_the_board(tmp_path, capsys):
     """A camera given with --camera whose images show no board was left out of --out without
     a word (the file then lacked a camera the user had asked for)."""

@@ -170,10 +170,12 @@ def _natural_key(name: str) -> tuple:
     return (tuple(int(t) if i % 2 else t for i, t in enumerate(parts)), name)
 
 
-def list_images(folder: str | Path) -> list[Path]:
+def list_images(folder: str | Path, suffixes: tuple[str, ...] = IMAGE_SUFFIXES) -> list[Path]:
     """The image files of ``folder`` in natural name order (numbers by value, so ffmpeg's
-    unpadded ``frame%d.png`` reads 1, 2, …, 10; :data:`IMAGE_SUFFIXES`)."""
-    files = (p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    unpadded ``frame%d.png`` reads 1, 2, …, 10; :data:`IMAGE_SUFFIXES`, or ``suffixes``: the
+    calibration readers take videos too). Every folder reader lists through it, so the
+    cameras of a rig pair their i-th files alike."""
+    files = (p for p in Path(folder).iterdir() if p.suffix.lower() in suffixes and p.is_file())
     return sorted(files, key=lambda p: _natural_key(p.name))
 
 
