@@ -27,6 +27,7 @@ Qualisys ``.qca.txt`` (the Pose2Sim demo's rig), see :func:`import_qca`.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import tomllib
 import xml.etree.ElementTree as ET
@@ -38,6 +39,8 @@ import numpy as np
 
 from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 QCA_SUBPIXELS = 64  # Qualisys stores intrinsics (and the sensor extent) in 1/64 pixel
 
@@ -187,8 +190,13 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
         raise ConfigError(f"{p}: cannot read Qualisys calibration: {e}") from e
     cams: dict[str, CameraModel] = {}
     b = float(binning_factor)
+    inactive: list[str] = []
     for i, tag in enumerate(root.iter("camera")):
         name = tag.get("serial") or f"cam{i + 1:02d}"
+        if tag.get("active", "1").strip() == "0":
+            # not in this calibration (QTM keeps a disabled camera's older values, or none)
+            inactive.append(name)
+            continue
         try:
             intr = tag.find("intrinsic")
             tr = tag.find("transform")
@@ -236,6 +244,11 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
         if problems:
             raise ConfigError(f"{p}: camera {name!r}: " + "; ".join(problems))
         cams[name] = cam
+    if inactive:
+        if not cams:
+            raise ConfigError(f"{p}: every camera is inactive (active=\"0\"): {', '.join(inactive)}")
+        log.warning("%s: inactive camera(s) left out (active=\"0\", not calibrated here): %s",
+                    p, ", ".join(inactive))
     if not cams:
         raise ConfigError(f"{p}: no <camera> in Qualisys calibration")
     return cams

@@ -254,6 +254,22 @@ def test_qca_rotation_of_a_rounded_file_is_orthonormal(tmp_path, qca_text):
 
 
 @pytest.mark.realdata
+def test_qca_inactive_cameras_are_left_out_and_named(tmp_path, qca_text, caplog):
+    """A camera QTM had disabled (active="0") was imported like the others, with the values
+    the file kept for it from before, or none."""
+    p = tmp_path / "off.qca.txt"
+    text = qca_text.replace('<camera active="1"', '<camera active="0"', 1)
+    p.write_text(text.replace('r11="0.5536380477336265"', 'r11="nan"', 1))  # (cam01's; never read)
+    with caplog.at_level("WARNING"):
+        cams = import_qca(p)
+    assert list(cams) == ["cam02", "cam03", "cam04"]
+    assert "cam01" in caplog.text and "inactive" in caplog.text
+    p.write_text(qca_text.replace('<camera active="1"', '<camera active="0"'))
+    with pytest.raises(ConfigError, match=r"every camera is inactive.*cam01, cam02, cam03, cam04"):
+        import_qca(p)
+
+
+@pytest.mark.realdata
 def test_qca_bad_transform_and_empty_file_are_config_errors(tmp_path, qca_text):
     p = tmp_path / "nan.qca.txt"
     p.write_text(qca_text.replace('r11="0.5536380477336265"', 'r11="nan"', 1))
