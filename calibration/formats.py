@@ -272,6 +272,10 @@ def _camera_from_table(key: str, table: Mapping, source: str) -> CameraModel:
         size = table.get("size")
         if size is None:  # no size: assume the principal point is central
             size = (2 * K[0, 2] + 1, 2 * K[1, 2] + 1)
+            # said, because frames of another size are then refused naming a size the file never gave
+            log.warning("%s: camera %r has no size; taken as %dx%d from its principal point (add "
+                        "size = [width, height] if its frames are another size)",
+                        where, name, round(size[0]), round(size[1]))
         elif not (isinstance(size, list) and len(size) == 2
                   and all(isinstance(v, int | float) and not isinstance(v, bool) for v in size)):
             # (an image's shape [h, w, 3] was read as w = h; a string by its characters)

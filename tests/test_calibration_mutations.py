@@ -94,6 +94,16 @@ def test_distortion_counts_are_those_opencv_takes(n):
         calibration_from_dict(doc, "rig.toml")
 
 
+def test_a_camera_without_size_says_which_size_it_was_given(caplog):
+    """A TOML camera without ``size`` got one from its principal point, silently: frames of
+    its real size were then refused naming a size (here 641x481) the file never had."""
+    doc = {"cam_0": {"name": "c", "matrix": [[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]}}
+    with caplog.at_level("WARNING"):
+        cams = calibration_from_dict(doc, "rig.toml")
+    assert cams["c"].size_wh == (641, 481)
+    assert "rig.toml: [cam_0]" in caplog.text and "no size" in caplog.text and "641x481" in caplog.text
+
+
 def test_nonfinite_matrix_entry_and_one_zero_side_are_refused():
     good = CameraModel.from_fov("c", (640, 480), 60.0)
     K = good.K.copy()
