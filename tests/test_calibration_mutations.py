@@ -99,7 +99,7 @@ def test_a_camera_without_size_says_which_size_it_was_given(caplog):
     its real size were then refused naming a size (here 641x481) the file never had."""
     doc = {"cam_0": {"name": "c", "matrix": [[500.0, 0, 320], [0, 500, 240], [0, 0, 1]]}}
     with caplog.at_level("WARNING"):
-        cams = calibration_from_dict(doc, "rig.toml")
+        cams, _ = calibration_from_dict(doc, "rig.toml")
     assert cams["c"].size_wh == (641, 481)
     assert "rig.toml: [cam_0]" in caplog.text and "no size" in caplog.text and "641x481" in caplog.text
 
