@@ -62,6 +62,9 @@ class PersonKeypointDetector:
     ):
         self.cfg = cfg
         self.spec = load_spec(cfg.path)
+        if self.spec.width != self.spec.height:  # (it failed on every frame instead)
+            raise ModelError(f"{self.spec.path}: input {self.spec.width}x{self.spec.height}: the person's "
+                             "region is cropped square, so the keypoint model's input must be square")
         self.model = OnnxModel(
             self.spec, cfg.providers, cfg.intra_op_threads, cfg.inter_op_threads, cfg.warmup_runs
         )

@@ -33,12 +33,12 @@ IN = 16  # input side
 
 
 def _tiny_model(
-    tmp_path, hm: np.ndarray, dm: np.ndarray, name="tiny", spec_extra="", input_name="image"
+    tmp_path, hm: np.ndarray, dm: np.ndarray, name="tiny", spec_extra="", input_name="image", in_wh=(IN, IN)
 ):
     """An ONNX model whose outputs are known constants (plus 0 * mean(input), so they depend on it).
     Returns the spec path."""
     k = hm.shape[1]
-    x = helper.make_tensor_value_info(input_name, TensorProto.FLOAT, [1, 3, IN, IN])
+    x = helper.make_tensor_value_info(input_name, TensorProto.FLOAT, [1, 3, in_wh[1], in_wh[0]])
     out_h = helper.make_tensor_value_info("heatmaps", TensorProto.FLOAT, [1, k, HM, HM])
     out_d = helper.make_tensor_value_info("depth", TensorProto.FLOAT, [1, k, HM, HM])
     inits = [
@@ -65,8 +65,8 @@ name = "tiny"
 keypoints = {K_NAMES!r}
 [input]
 name = "image"
-width = {IN}
-height = {IN}
+width = {in_wh[0]}
+height = {in_wh[1]}
 layout = "NCHW"
 colour = "RGB"
 mean = [0.5, 0.5, 0.5]
@@ -133,6 +133,15 @@ def test_integral_regression_matches_definition_on_random_maps():
         assert uv[k] == pytest.approx([u, v], rel=1e-12)
         assert z[k] == pytest.approx((p * D[k]).sum(), rel=1e-12)
         assert c[k] == pytest.approx(1 / (1 + np.exp(-H[k].max())))
+
+
+def test_a_model_with_a_non_square_input_is_refused_when_it_loads(tmp_path):
+    """The person's region is cropped square: a model whose input is not square loaded, and
+    then failed on every frame ("crop is 32x32, model wants 32x16")."""
+    k = len(K_NAMES)
+    spec = _tiny_model(tmp_path, _peaked(k, [(4, 4)] * k), np.zeros((1, k, HM, HM)), in_wh=(32, 16))
+    with pytest.raises(ModelError, match=r"tiny\.toml.*32x16.*square"):
+        PersonKeypointDetector(ModelConfig(path=str(spec), detector="none", warmup_runs=0), with_mask=False)
 
 
 def test_heatmap_model_plugs_into_the_detector_without_code(tmp_path):
