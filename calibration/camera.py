@@ -222,8 +222,12 @@ class CameraModel:
         if abs(min(sx, sy) / max(sx, sy) - 1) <= rtol:
             s = max(sx, sy)
             return self.scaled(s).with_intrinsics(size_wh=(w, h))
+        hint = ""
+        if abs(w / h0 - h / w0) < 0.005:  # (frames turned by 90 degrees, or a size written [h, w])
+            hint = (" (the frames are the calibration turned by 90 degrees: a camera's `rotate`, or a "
+                    "calibration size written [height, width]? It is [width, height])")
         raise ValueError(f"camera {self.name!r}: calibrated at {w0}x{h0}, frames are {w}x{h}: "
-                         "neither a resolution change nor a small crop")
+                         f"neither a resolution change nor a small crop{hint}")
 
     def transform_world(self, R_new_old: np.ndarray, t_new_old: np.ndarray = (0.0, 0.0, 0.0),
                         scale: float = 1.0) -> CameraModel:

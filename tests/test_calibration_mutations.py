@@ -132,8 +132,13 @@ def test_for_image_size_near_aspect_and_one_sided_crop():
     np.testing.assert_allclose(got.K[1, 1], cam.K[1, 1] * sy)
     np.testing.assert_allclose(got.K[1, 2], (cam.K[1, 2] + 0.5) * sy - 0.5)
     # one side within the 2 % crop tolerance, the other 48 % off: neither a crop nor a resize
-    with pytest.raises(ValueError, match="neither a resolution change nor a small crop"):
+    with pytest.raises(ValueError, match="neither a resolution change nor a small crop") as e:
         CameraModel.from_fov("c", (1088, 1920), 40.0).for_image_size((1080, 1000))
+    assert "90 degrees" not in str(e.value)
+    # frames of the calibration's size turned (a size written [h, w], or `rotate`): said so
+    for wh in ((1920, 1088), (960, 544)):
+        with pytest.raises(ValueError, match=r"turned by 90 degrees.*\[width, height\]"):
+            CameraModel.from_fov("c", (1088, 1920), 40.0).for_image_size(wh)
 
 
 def test_look_at_along_up_is_refused():
