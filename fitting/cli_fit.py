@@ -1,10 +1,13 @@
 """``mocapd fit IN.npz --out OUT.npz [--body open|PATH] [--iters N]``: SMPL poses from 3D keypoints.
 
-IN (npz): ``kp3d (T, 26, 3)`` metres in camera space (Halpe-26 order); optional
+IN (npz): ``kp3d (T, 26, 3)`` metres in camera space (Halpe-26 order; or any world frame:
+the fit does not depend on its axes); optional
 ``conf (T, 26)``, ``kp2d (T, 26, 2)`` pixels and ``K (3, 3)`` (then L2D is used), and
 ``dist`` (4, 5, 8, 12 or 14 OpenCV coefficients) with which kp2d is undistorted; without
 ``dist`` the 2D points are taken as undistorted (``mocapd keypoints`` writes kp2d in the
-original, distorted image with its camera's ``dist``).
+original, distorted image with its camera's ``dist``). ``mocapd replay``'s POSES.npz is an IN
+too: its ``kp3d`` with ``kp3d_conf`` as conf, 3D only (its per-camera kp2d come without the
+cameras' calibration).
 K must have finite positive fx, fy and last row (0, 0, 1). OUT (npz): ``poses (T, 72)``,
 ``betas (B,)`` (the sequence's one shape: its posterior over all frames, the shape
 prior counted once; B the body model's number of shape components, 10 for the open body
@@ -94,6 +97,14 @@ def load_input(path) -> dict:
     if T == 0:
         raise MocapError(f"{path}: kp3d has no frames (T = 0): nothing to fit")
     out = {"kp3d": kp}
+    if "kp3d_conf" in d and "conf" not in d:
+        # mocapd replay's POSES.npz: its fused 3D keypoints and their confidence; its kp2d
+        # (C, T, 26, 2) are the cameras' own, whose calibration the file does not hold
+        d["conf"] = d.pop("kp3d_conf")
+        if "kp2d" in d and np.ndim(d["kp2d"]) == 4 and "K" not in d:
+            log.info("%s: a replay's POSES.npz: its kp3d and kp3d_conf are fitted (3D only: its kp2d "
+                     "are per camera, without the cameras' calibration)", path)
+            del d["kp2d"]
     shapes = {"conf": (T, 26), "kp2d": (T, 26, 2), "K": (3, 3)}
     for name, shape in shapes.items():
         if name in d:
@@ -153,7 +164,7 @@ def load_input(path) -> dict:
     return out
 
 
-_INPUT_ARRAYS = ("kp3d", "conf", "kp2d", "K", "dist")
+_INPUT_ARRAYS = ("kp3d", "conf", "kp2d", "K", "dist", "kp3d_conf")  # (kp3d_conf: a replay's POSES.npz)
 
 
 def _member(z, name: str, path: Path) -> np.ndarray:

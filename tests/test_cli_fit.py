@@ -583,3 +583,27 @@ def test_body_open_given_wins_over_the_configs_body(tmp_path, body_file, capsys)
     assert "with body 'toy'" in capsys.readouterr().out  # the config's body when --body is not given
     assert main(["fit", str(inp), "--out", str(tmp_path / "b.npz"), "--config", str(cfg), "--body", "open"]) == 0
     assert "with body 'open'" in capsys.readouterr().out
+
+
+def test_a_replays_poses_npz_is_fitted_from_its_3d_keypoints(tmp_path, body_file, capsys):
+    """``mocapd replay``'s POSES.npz was refused ("kp2d must be (T,26,2), got (2,T,26,2)"):
+    it is an IN now, its kp3d with kp3d_conf, 3D only (no calibration for its kp2d)."""
+    from mocapd.daemon.replay import results_to_arrays
+
+    body, th, trans, kp = _seq(6)
+    empty = results_to_arrays([], ["cam01", "cam02"])  # the file's layout, as replay writes it
+    arrays = {k: np.zeros((2, 6) + v.shape[2:]) if k.startswith("kp2d") else v for k, v in empty.items()}
+    kp3d, conf = kp.copy(), np.ones((6, 26))
+    kp3d[3], conf[3] = np.nan, 0.0  # a frame without 3D keypoints
+    arrays.update(kp3d=kp3d, kp3d_conf=conf, poses=np.zeros((6, 72)), trans=np.zeros((6, 3)),
+                  scale=np.ones(6), timestamps_ns=np.arange(6) * 16_666_667,
+                  tracking=np.array(["tracking"] * 6))
+    assert set(arrays) == set(empty) and arrays["kp2d"].shape == (2, 6, 26, 2)
+    inp, out = tmp_path / "poses.npz", tmp_path / "fit.npz"
+    np.savez(inp, **arrays)
+    assert _fit(inp, out, body_file, "--iters", "5") == 0
+    assert "fitted 6 frames" in capsys.readouterr().out
+    with np.load(out) as z:
+        assert z["tracking"][3] == "lost"
+        ok = conf > 0
+        assert np.linalg.norm(z["kp3d_fit"] - kp, axis=-1)[ok].mean() < 0.01
