@@ -323,7 +323,7 @@ class OutputConfig(Section):
     status_misses: int = Field(3, ge=1, le=100, description="dynamixel: silent reads in a row that make a fault")
     hardware_error_address: int = Field(
         70, ge=0, lt=65536, description="dynamixel: Hardware Error Status address (X series 70)")
-    group_time_ms: int | None = Field(None, gt=0, description="ssc32: T of each group move (default: one command period)")
+    group_time_ms: int | None = Field(None, gt=0, le=65535, description="ssc32: T of each group move, ms (at most 65535, the board's; default: one command period)")
     mit_kp: float = Field(20.0, ge=0, description="cubemars: position gain kp of the MIT command")
     mit_kd: float = Field(1.0, ge=0, description="cubemars: damping kd of the MIT command")
     mit_ranges: tuple[_PosFloat, _PosFloat, _PosFloat, _PosFloat, _PosFloat] = Field(

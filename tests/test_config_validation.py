@@ -179,6 +179,14 @@ def test_channel_index_must_fit_the_kinds_wire(tmp_path, kind, unit, good, bad):
     assert k == "outputs[0].channels[0].index"
 
 
+def test_ssc32_group_time_is_at_most_the_boards_65535_ms(tmp_path):
+    """The SSC-32's T takes at most 65535 ms; a larger group_time_ms went on the wire."""
+    head = CAMERA + '[[outputs]]\nkind = "ssc32"\nport = "loop://"\n'
+    load_config(write(tmp_path, head + "group_time_ms = 65535\n" + channel(0)))
+    ((line, k, msg),) = problems(write(tmp_path, head + "group_time_ms = 65536\n" + channel(0)))
+    assert (line, k) == (head.count("\n") + 1, "outputs[0].group_time_ms") and "65535" in msg
+
+
 def test_dbc_file_must_exist_and_parse_and_have_message_and_signals(tmp_path, monkeypatch):
     head = CAMERA + '[[outputs]]\nkind = "dbc"\nport = "v"\ninterface = "virtual"\ndbc = "{dbc}"\nmessage = "{msg}"\n'
     ch = channel(0, "deg", -90.0, 90.0, 'signal = "{sig}"\n')
