@@ -216,6 +216,10 @@ def main(args) -> int:
     if not src.exists():
         log.error("input %s does not exist", src)
         return 2
+    if src.suffix.lower() == ".mcap":  # (it was "cannot be decoded" as a video)
+        log.error("input %s: an MCAP recording; keypoints takes a video or an image folder "
+                  "(mocapd replay runs a recording: --out-poses holds its keypoints)", src)
+        return 2
     out, overlay = _check_outputs(args, src)  # before the model loads: a bad one costs no work
     cfg = ModelConfig(
         path=args.model,

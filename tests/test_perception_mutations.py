@@ -1065,3 +1065,13 @@ def test_keypoints_verb_on_a_folder_of_videos_says_to_give_the_video(tmp_path, m
     err = capfd.readouterr().err
     assert f"no frames read from {tmp_path / 'videos'}" in err and "cam01.mp4, cam02.mp4" in err
     assert "give one video file as the input" in err
+
+
+def test_keypoints_verb_on_a_recording_points_to_replay(tmp_path, capfd):
+    """An .mcap was reported as a video that "cannot be decoded"."""
+    from mocapd.daemon.cli import main
+
+    (tmp_path / "take.mcap").write_bytes(b"\x89MCAP0\r\n")
+    assert main(["keypoints", str(tmp_path / "take.mcap"), "--out", str(tmp_path / "k.npz")]) == 2
+    err = capfd.readouterr().err
+    assert "an MCAP recording" in err and "mocapd replay" in err and not (tmp_path / "k.npz").exists()
