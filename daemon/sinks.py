@@ -5,9 +5,9 @@
 - :class:`EventSink`: handles every pose it dequeues (VMC, WebSocket, files).
 - :class:`HardwareSink`: ticks at ``rate_hz`` whether or not poses arrive
   (so the watchdog can act on silence), takes the newest pose, retargets it,
-  passes it through the safety layer and sends the result. Port loss is
-  reported and retried with bounded exponential back-off; the other sinks
-  carry on (each has its own thread).
+  passes it through the safety layer and sends the result. Port loss (and any
+  other fault while connecting) is reported and retried with bounded exponential
+  back-off; the other sinks carry on (each has its own thread).
 - :func:`build_sinks` builds the enabled sinks of a config, :class:`SinkFanout`
   publishes to all of them and owns the e-stop latch they share.
 """
@@ -310,12 +310,24 @@ class HardwareSink(Sink):
             self._error(e)
             self.driver.close()
             log.warning("output %s: %s; retry in %.1f s", self.name, e, self._backoff)
-            self._next_retry = now + self._backoff
-            self._backoff = min(self._backoff * 2, self.reconnect_max_s)
+            self._retry_later(now)
             return
-        except Exception:  # not a device fault (a bug): a tick fault, but the port is not left open
-            self.driver.close()  # (unowned: the next connect opened it again beside it)
-            raise
+        except Exception as e:  # not a device fault (a bug, a value a library refuses): reported
+            # and retried as one, with its back-off (it was a tick fault: retried on every tick,
+            # and its run of failing ticks latched the shared e-stop, a clear tripping it again);
+            # its traceback once per kind, a line per retry. The port is not left open (unowned:
+            # the next connect opened it again beside it)
+            self._retry_later(now)
+            if ("connecting failed", type(e)) not in self._faults_logged:
+                self._faults_logged.add(("connecting failed", type(e)))
+                log.exception("output %s: connecting failed (%s); retry in %.1f s", self.name, e,
+                              self._next_retry - now)  # fmt: skip
+            else:
+                log.warning("output %s: connecting failed (%s: %s); retry in %.1f s", self.name,
+                            type(e).__name__, e, self._next_retry - now)  # fmt: skip
+            self._error(e)
+            self.driver.close()
+            return
         if self.reconnects or self.sent:
             log.info("output %s: reconnected", self.name)
         # the backoff resets once the link has carried commands for a second: a device that opens
@@ -333,6 +345,10 @@ class HardwareSink(Sink):
         log.warning("output %s: %s; reconnecting in %.1f s (other sinks carry on)", self.name, e, self._backoff)
         self.driver.close()
         self.connected = False
+        self._retry_later(now)
+
+    def _retry_later(self, now: float) -> None:
+        """The next connection attempt after the back-off, which doubles (up to reconnect_max_s)."""
         self._next_retry = now + self._backoff
         self._backoff = min(self._backoff * 2, self.reconnect_max_s)
 

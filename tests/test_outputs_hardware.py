@@ -220,6 +220,58 @@ def test_a_tick_that_keeps_failing_latches_the_estop_and_turns_the_actuators_off
         s.stop(1.0)
 
 
+class _FakeTime:
+    """A clock and a stop event for ``HardwareSink._run``: each wait moves the clock on (the
+    real loop, deterministic, no sleeping); the sink stops at ``end``."""
+
+    def __init__(self, end: float) -> None:
+        self.t, self.end = 0.0, end
+
+    def __call__(self) -> float:
+        return self.t
+
+    def is_set(self) -> bool:
+        return self.t >= self.end
+
+    def wait(self, d: float) -> bool:
+        self.t += max(d, 0.0)
+        return self.is_set()
+
+    def set(self) -> None:
+        self.end = self.t
+
+
+def test_a_fault_while_connecting_is_retried_with_back_off_and_does_not_latch_the_estop(caplog):
+    """A fault that is no device error in open() (a value a library refuses, a bug) was a tick
+    fault: retried on every tick (100 opens a second, a traceback-less warning storm aside),
+    and after watchdog_s of failing ticks it latched the e-stop shared by every output; the
+    clear did not hold either (the next failing tick tripped it again at once). It is now
+    reported once per back-off period (its traceback once) and retried with the device
+    faults' growing back-off; the sink never connected, so it has nothing to switch off."""
+    s = hw_sink("maestro", 2, watchdog_s=0.3)
+    real_open, opens = s.driver.open, []
+
+    def bad_open():
+        opens.append(s.clock())
+        raise ValueError("a value the library refuses")
+
+    s.driver.open = bad_open
+    s.clock = s._stop = ft = _FakeTime(1.5)
+    with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+        s._run()
+    assert not s.latch.tripped, s.latch.reason
+    assert len(opens) == 4 and np.allclose(np.diff(opens), [0.1, 0.2, 0.4], atol=0.011), opens
+    assert s.errors == 4 and "ValueError: a value the library refuses" in s.last_error
+    recs = [r for r in caplog.records if "a value the library refuses" in r.getMessage()]
+    assert len(recs) == 4 and sum(r.exc_info is not None for r in recs) == 1
+    assert all("retry in" in r.getMessage() for r in recs)
+    # the fault gone, the next retry (0.8 s after the last) connects
+    s.driver.open = real_open
+    ft.end = 3.0
+    s._run()
+    assert s.reconnects == 1 and s.sent > 0 and not s.latch.tripped
+
+
 def test_estop_input_file_latches(tmp_path):
     stop_file = tmp_path / "ESTOP"
     s = hw_sink("maestro", 2, estop_input=str(stop_file))
@@ -844,8 +896,8 @@ def test_an_estop_during_the_stop_s_ease_to_neutral_ends_it_at_once():
 
 
 def test_an_unexpected_fault_in_enable_closes_the_link_it_opened(tmp_path):
-    """enable() raising what no step expects (a bug, a value a library refuses) is a tick fault
-    (counted, the sink ticks on); the port it had opened is closed too. It stayed open, unowned:
+    """enable() raising what no step expects (a bug, a value a library refuses) is counted and
+    retried after the back-off, as a device fault; the port it had opened is closed too. It stayed open, unowned:
     the next connect opened the port again beside it, and on a real tty the old handle's
     exclusive lock refused every retry ("in use by another process")."""
     s = hw_sink("maestro", 2, rate_hz=50)
@@ -859,9 +911,11 @@ def test_an_unexpected_fault_in_enable_closes_the_link_it_opened(tmp_path):
         enable()
 
     s.driver.enable = enable_once_broken
-    with pytest.raises(RuntimeError):
-        s._tick(0.0)
+    s._tick(0.0)
     assert not s.connected and s.driver.link.serial is None  # closed, not left open
+    assert s.errors == 1 and s.last_error == "RuntimeError: a bug in enable"
+    s._tick(0.05)
+    assert len(calls) == 1  # within the back-off (0.1 s): not tried again
     s._tick(0.2)
     assert s.connected and len(calls) == 2
     s.driver.close()
