@@ -1,5 +1,7 @@
 """The safety layer under random and adversarial input (hypothesis)."""
 
+import sys
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -185,6 +187,58 @@ def test_estop_trip_and_clear_between_ticks_is_seen():
     s.update([1800.0, 0.5, 15.0], "tracking", 2.01)
     s.step(2.01)
     assert s.state == "ramp"  # the stop restarted the ramp even though it was never seen tripped
+
+
+def _interrupted(latch, run, code, k, interrupt) -> bool:
+    """Run ``run()`` with ``interrupt()`` called once, before the k-th bytecode executed in
+    ``code`` (as a signal handler or another thread may run between any two); -> whether
+    ``run`` had that many bytecodes."""
+    n, hit = 0, False
+
+    def local(frame, event, arg):
+        nonlocal n, hit
+        if event == "opcode":
+            if n == k and not hit:
+                hit = True
+                interrupt()
+            n += 1
+        return local
+
+    def glob(frame, event, arg):
+        if frame.f_code is code:
+            frame.f_trace_opcodes = True
+            return local
+        return None
+
+    old = sys.gettrace()
+    sys.settrace(glob)
+    try:
+        run()
+    finally:
+        sys.settrace(old)
+    return hit
+
+
+def test_a_tripped_latch_always_has_a_reason_whatever_interleaves():
+    """A trip from a signal handler between clear()'s two assignments (the flag down, then
+    the reason emptied) left the latch tripped with no reason (mocapd estop, the status page and
+    the log said nothing of why); a clear() (another thread) inside trip() did the same. The
+    trip, at any bytecode of a clear, and a clear at any bytecode of a trip: tripped always
+    has a reason (and an untripped latch none)."""
+    for run_name, other in (("clear", "trip"), ("trip", "clear")):
+        for k in range(200):
+            latch = EstopLatch()
+            if run_name == "clear":
+                latch.trip("first")
+            run = getattr(latch, run_name)
+            interrupt = (lambda la=latch: la.trip("SIGUSR1")) if other == "trip" else latch.clear
+            if not _interrupted(latch, run, getattr(EstopLatch, run_name).__code__, k, interrupt):
+                break
+            assert latch.reason if latch.tripped else latch.reason == "", (run_name, k, latch.reason)
+        assert k > 2  # (the tracing did reach the method's bytecodes)
+    latch = EstopLatch()
+    latch.trip("")
+    assert latch.tripped and latch.reason == "estop"
 
 
 def test_check_wire_refuses_unsafe():

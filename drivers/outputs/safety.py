@@ -44,28 +44,38 @@ class EstopLatch:
     handler; readers poll ``tripped`` every tick. A trip (of a latch not already
     tripped) bumps ``generation``, so sinks see that a stop happened even if it was
     cleared between two of their ticks (``clear()`` leaves it as it is).
+
+    A tripped latch always has a ``reason`` (not tripped: ""): a trip writes its reason
+    before it raises the flag, and ``clear()`` is one assignment (the flag), so a trip
+    from a signal handler or another thread at any point of a clear, or a clear inside a
+    trip, cannot leave the flag up with the reason emptied (clear() emptied the reason
+    after lowering the flag, and a trip between the two lost its reason).
     """
 
     def __init__(self) -> None:
         self._tripped = False
         self.generation = 0
         self.trips = 0
-        self.reason = ""
+        self._reason = ""
 
     @property
     def tripped(self) -> bool:
         return self._tripped
 
+    @property
+    def reason(self) -> str:
+        """Why the latch is tripped ("" when it is not)."""
+        return self._reason if self._tripped else ""
+
     def trip(self, reason: str = "estop") -> None:
-        self.reason = reason
+        self._reason = reason or "estop"
         if not self._tripped:
             self.trips += 1
             self.generation += 1
         self._tripped = True
 
     def clear(self) -> None:
-        self._tripped = False
-        self.reason = ""
+        self._tripped = False  # (the reason stays behind, unread: see ``reason``)
 
 
 def check_wire(values: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
