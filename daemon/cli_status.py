@@ -26,7 +26,12 @@ def main(args) -> int:
     try:
         print(format_status(scrape(url)))
     except MocapError as e:
-        print(f"mocapd status: {e}", file=sys.stderr)
+        # without -c and --url only the default port was tried: a daemon whose config sets
+        # another [metrics] port is reached with that config
+        hint = ("" if cfg is not None or args.url is not None else
+                " (the default metrics port; a daemon with another config: mocapd status -c CONFIG, "
+                "or --url URL)")  # fmt: skip
+        print(f"mocapd status: {e}{hint}", file=sys.stderr)
         rc = 2
     if cfg is not None:
         try:

@@ -261,6 +261,28 @@ def test_status_exits_2_when_no_daemon_answers(capsys):
     assert "cannot reach the daemon's metrics" in capsys.readouterr().err
 
 
+def test_status_without_a_config_says_how_to_reach_a_daemon_with_another_one(capsys, monkeypatch):
+    """Without -c (or --url) status tries the default port only; a daemon whose config sets
+    another [metrics] port was "cannot reach" with no word of -c CONFIG."""
+    from mocapd.daemon import metrics
+    from mocapd.daemon.errors import MocapError
+
+    urls = []
+
+    def refused(url, timeout=2.0):
+        urls.append(url)
+        raise MocapError(f"cannot reach the daemon's metrics at {url}: [Errno 111] Connection refused")
+
+    monkeypatch.setattr(metrics, "scrape", refused)
+    assert cli_main(["status"]) == 2
+    err = capsys.readouterr().err
+    assert urls == ["http://127.0.0.1:9478/metrics"]
+    assert "cannot reach the daemon's metrics" in err and "mocapd status -c CONFIG" in err, err
+    assert len(err.strip().splitlines()) == 1
+    assert cli_main(["status", "--url", "http://127.0.0.1:9/metrics"]) == 2  # a URL given: no advice
+    assert "-c CONFIG" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("url, want", [
     ("", "is not a metrics URL"),  # urllib's ValueError ("unknown url type") was a traceback
     ("http://[::1", "is not a metrics URL"),
