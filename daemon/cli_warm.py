@@ -4,6 +4,7 @@ replay and the tests then load them in about a second."""
 
 from __future__ import annotations
 
+import sys
 import time
 
 
@@ -22,7 +23,7 @@ def main(args) -> int:
     try:
         fcfg = load_config(args.config).fitting
     except MocapError as e:
-        print(f"mocapd warm: {e}")
+        print(f"mocapd warm: {e}", file=sys.stderr)
         return 2
     from mocapd.fitting import load_body_model
     from mocapd.fitting._jit import cache_location
@@ -35,7 +36,7 @@ def main(args) -> int:
     try:
         body = load_body_model(fcfg.body)
     except MocapError as e:
-        print(f"mocapd warm: {e}")
+        print(f"mocapd warm: {e}", file=sys.stderr)
         return 2
     t1 = time.perf_counter()
     f = StreamingFitter(body, fcfg, compile="wait")

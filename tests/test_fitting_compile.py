@@ -176,6 +176,27 @@ def test_warm_verb_prints_cache_and_time(capsys):
     assert cli_warm.main(p.parse_args(["--config", "/nonexistent.toml"])) == 2
 
 
+def test_warm_prints_its_errors_on_stderr(tmp_path, capsys):
+    """A config or body model warm cannot load: exit 2 with the error on stderr (it was
+    printed on stdout), nothing on stdout but the cache line before the body model."""
+    import argparse
+
+    from mocapd.daemon import cli_warm
+
+    p = argparse.ArgumentParser()
+    cli_warm.add_arguments(p)
+    assert cli_warm.main(p.parse_args(["--config", str(tmp_path / "nonexistent.toml")])) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.startswith("mocapd warm: ") and "nonexistent.toml" in err
+    (tmp_path / "body.npz").write_bytes(b"not a body model")
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[fitting]\nbody = "body.npz"\n')
+    assert cli_warm.main(p.parse_args(["--config", str(cfg)])) == 2
+    out, err = capsys.readouterr()
+    assert out.startswith("numba cache: ") and "mocapd warm" not in out
+    assert err.startswith("mocapd warm: ") and "body.npz" in err, err
+
+
 @pytest.mark.parametrize("has3, hess, nb", [(True, True, 10), (False, True, 10), (True, False, 0)])
 def test_normal_eq_numpy_matches_kernel(has3, hess, nb):
     from mocapd.fitting.refine import _normal_eq, _normal_eq_numpy
