@@ -859,6 +859,9 @@ def _camera_file_problem(c: CameraConfig) -> str | None:
         return why
     if c.kind in ("video", "mcap") and not p.is_file():
         return f"{_CAMERA_FILES[c.kind]} not found: {p}"
+    if c.kind in ("video", "mcap") and p.stat().st_size == 0:  # its size only: nothing is opened
+        # (run, record and replay refused it at open: "cannot be decoded")
+        return f"{_CAMERA_FILES[c.kind]} is empty (0 bytes): {p}"
     if c.kind == "images":
         if not p.is_dir():
             return f"image folder not found: {p}"

@@ -261,6 +261,22 @@ def test_missing_camera_files_are_refused(tmp_path, kind, path, why):
     assert (line, k) == (4, "cameras[0].path") and why in msg and str(tmp_path / path) in msg
 
 
+@pytest.mark.parametrize("kind,path,why", [
+    ("video", "cam0.mp4", "video file is empty (0 bytes)"),  # run/record/replay refused it at open only
+    ("mcap", "session.mcap", "recording is empty (0 bytes)"),
+])
+def test_empty_camera_files_are_refused(tmp_path, kind, path, why, capsys, monkeypatch):
+    (tmp_path / path).write_bytes(b"")
+    cfg = write(tmp_path, f'[[cameras]]\nname = "cam0"\nkind = "{kind}"\npath = "{path}"\n')
+    ((line, k, msg),) = problems(cfg)
+    assert (line, k) == (4, "cameras[0].path") and why in msg and str(tmp_path / path) in msg
+    from mocapd.drivers.cameras import cv2_capture
+
+    monkeypatch.setattr(cv2_capture, "VideoCapture", lambda *a: pytest.fail("check-config opened the video"))
+    rc, out = check_config(capsys, cfg)
+    assert rc == 1 and f"{cfg}:4: cameras[0].path: " in out and why in out, out
+
+
 def test_camera_files_resolve_against_the_config_folder(tmp_path, monkeypatch):
     (tmp_path / "take").mkdir()
     (tmp_path / "take" / "cam0.mp4").write_bytes(b"\0")
