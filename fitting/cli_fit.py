@@ -230,7 +230,7 @@ def _save(path: Path, arrays: dict) -> None:
         raise MocapError(f"--out {path}: {e}") from e
 
 
-def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
+def fit_sequence(data: dict, body, cfg, smooth: bool = True, timing: dict | None = None) -> dict:
     """Fit every frame of ``data`` (as :func:`load_input` returns) -> OUT arrays.
 
     With ``cfg.fit_shape`` the shape comes first: the whole sequence is one shape window
@@ -252,16 +252,19 @@ def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
     0``, fewer than two frames seen) the causal pass's poses are kept and its lost frames
     bridged the same way (:func:`_bridge`). ``tracking`` is the forward pass's (``lost``,
     ``reacquired`` as the live fit would say). ``smooth`` off: the causal streaming pass
-    alone, its lost frames holding the previous pose (the rest pose before any)."""
+    alone, its lost frames holding the previous pose (the rest pose before any).
+
+    ``timing`` (a dict): its ``"frames_s"`` gets the seconds the passes spent fitting frames
+    (each pass's frame loop), not building their fitters."""
     betas = None
     if cfg.fit_shape:
-        betas = _run(data, body, cfg, None)["betas"]
+        betas = _run(data, body, cfg, None, timing=timing)["betas"]
         cfg = cfg.model_copy(update={"fit_shape": False})
     T = data["kp3d"].shape[0]
-    out = _run(data, body, cfg, betas)
+    out = _run(data, body, cfg, betas, timing=timing)
     seen = np.flatnonzero(out["tracking"] != "lost")
     if smooth and seen.size >= 2 and cfg.iters > 0 and cfg.w_temporal > 0:
-        back = _run(data, body, cfg, betas, order=range(T - 1, -1, -1))
+        back = _run(data, body, cfg, betas, order=range(T - 1, -1, -1), timing=timing)
         # the seen frames: the two passes' mean; the lost ones (where each pass only holds a
         # pose) interpolated between the seen frames around them, the nearest seen frame's
         # before the first and after the last
@@ -279,7 +282,7 @@ def fit_sequence(data: dict, body, cfg, smooth: bool = True) -> dict:
 
         cfg2 = cfg.model_copy(update={"w_temporal": 2.0 * cfg.w_temporal})
         tracking = out["tracking"]
-        out = _run(data, body, cfg2, betas, target=target, done=est)
+        out = _run(data, body, cfg2, betas, target=target, done=est, timing=timing)
         out["tracking"] = tracking  # a prior every frame: the sweep cannot tell a reacquisition
         # a lost frame has no data term: its part of the energy is minimised by the
         # interpolation between the seen frames around it, as the sweep left them (the sweep
@@ -341,9 +344,10 @@ def _mean_state(a: FitState, b: FitState) -> FitState:
     return FitState(quat_to_rotvec(q), a.betas, 0.5 * (a.scale + b.scale), 0.5 * (a.trans + b.trans))
 
 
-def _run(data: dict, body, cfg, betas, order=None, target=None, done=None) -> dict:
+def _run(data: dict, body, cfg, betas, order=None, target=None, done=None, timing=None) -> dict:
     """One streaming pass over the frames in ``order`` (default: forward). ``target(t)``: a
-    prior for frame t (:meth:`StreamingFitter.fit`), with ``done[t]`` set to its fit."""
+    prior for frame t (:meth:`StreamingFitter.fit`), with ``done[t]`` set to its fit.
+    ``timing``: the frame loop's seconds are added to its ``"frames_s"``."""
     from mocapd.calibration.camera import CameraModel
     from mocapd.fitting.streaming import StreamingFitter
     from mocapd.fitting.types import Keypoints3D
@@ -363,6 +367,7 @@ def _run(data: dict, body, cfg, betas, order=None, target=None, done=None) -> di
     kpf = np.zeros((T, 26, 3))
     shapes = np.zeros((T, fitter.betas.size))
     tracking = [""] * T
+    t_loop = time.perf_counter()
     for t in range(T) if order is None else order:
         extra = {}
         if cams:
@@ -383,6 +388,8 @@ def _run(data: dict, body, cfg, betas, order=None, target=None, done=None) -> di
         tracking[t] = p.tracking
         if done is not None:
             done[t] = FitState(p.pose_aa, fitter.betas, p.scale, p.trans_m)
+    if timing is not None:
+        timing["frames_s"] = timing.get("frames_s", 0.0) + time.perf_counter() - t_loop
     return {"poses": poses, "trans": trans, "scale": scale, "kp3d_fit": kpf,
             "tracking": np.array(tracking), "shapes": shapes,
             "betas": fitter.betas}  # fmt: skip
@@ -424,9 +431,18 @@ def main(args) -> int:
                          "to overwrite it (choose another --out)")  # fmt: skip
     data = load_input(args.input)
     body = load_body_model(body_arg)
+    # the per-frame time is the frames' fitting only. The one-off start-up (the fitting kernels
+    # loaded from numba's cache, or compiled without `mocapd warm`; then each pass's fitter
+    # built) is said apart: it was in the per-frame time, one frame "880 ms/frame" where its
+    # fit took ~2 ms
+    from mocapd.fitting.streaming import StreamingFitter
+
     t0 = time.perf_counter()
-    out = fit_sequence(data, body, cfg, smooth=not args.no_smooth)
-    dt = time.perf_counter() - t0
+    StreamingFitter(body, cfg)  # (the passes' own fitters then find the kernels loaded)
+    timing: dict = {}
+    out = fit_sequence(data, body, cfg, smooth=not args.no_smooth, timing=timing)
+    dt = timing.get("frames_s", 0.0)
+    startup = time.perf_counter() - t0 - dt
     T = data["kp3d"].shape[0]
     c = data.get("conf", np.ones((T, 26)))
     with np.errstate(over="ignore", invalid="ignore"):  # (keypoints near 1e308 m: a lost frame)
@@ -436,9 +452,11 @@ def main(args) -> int:
     _save(out_path, out)
     lost = int(np.count_nonzero(out["tracking"] == "lost"))
     err_txt = f"mean keypoint error {1e3 * mean_err:.1f} mm" if lost < T else "no keypoint error (no frame fitted)"
+    start_txt = (f"; start-up {startup:.2f} s (the fitting kernels loaded or compiled, the passes' "
+                 "fitters built; not in the per-frame time)" if startup >= 0.1 else "")  # fmt: skip
     print(
         f"fitted {T} frames with body {body.name!r} in {dt:.2f} s ({1e3 * dt / max(T, 1):.2f} ms/frame); "
-        f"{err_txt} -> {out_path}"
+        f"{err_txt} -> {out_path}{start_txt}"
     )
     if lost:
         how = ("hold the previous pose" if args.no_smooth

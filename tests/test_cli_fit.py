@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -583,3 +584,32 @@ def test_body_open_given_wins_over_the_configs_body(tmp_path, body_file, capsys)
     assert "with body 'toy'" in capsys.readouterr().out  # the config's body when --body is not given
     assert main(["fit", str(inp), "--out", str(tmp_path / "b.npz"), "--config", str(cfg), "--body", "open"]) == 0
     assert "with body 'open'" in capsys.readouterr().out
+
+
+def test_the_per_frame_time_counts_the_fitting_only(tmp_path, body_file, capsys, monkeypatch):
+    """One frame was "in 0.88 s (880 ms/frame)": the timed region held the one-off start-up
+    (the fitting kernels loaded from numba's cache, or compiled; each pass's fitter built).
+    Here the first warm-up takes 0.6 s (as numba's first call) and each later fitter 0.15 s
+    (two passes: the shape, then the poses): the per-frame time leaves all of it out, and the
+    line says what the start-up took on its own."""
+    import re
+
+    from mocapd.fitting.streaming import StreamingFitter
+
+    real, calls = StreamingFitter._warm_up_kernels, []
+
+    def slow_first(self):
+        calls.append(1)
+        time.sleep(0.6 if len(calls) == 1 else 0.15)
+        real(self)
+
+    monkeypatch.setattr(StreamingFitter, "_warm_up_kernels", slow_first)
+    _, _, _, kp = _seq(1)
+    inp, out = tmp_path / "in.npz", tmp_path / "out.npz"
+    np.savez(inp, kp3d=kp)
+    assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file), "--iters", "5"]) == 0
+    line = capsys.readouterr().out
+    ms = float(re.search(r"\(([\d.]+) ms/frame", line).group(1))
+    assert ms < 100, line
+    startup = re.search(r"start-up ([\d.]+) s", line)
+    assert len(calls) == 3 and startup and float(startup.group(1)) >= 0.9, line
