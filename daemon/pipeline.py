@@ -1470,8 +1470,11 @@ class Pipeline:
                 except Exception as e:
                     _stage_error("fitting", e)
                     pose = None
-                if pose is not None and not (pose.is_finite() and np.isfinite(pose.joints_m).all()):
-                    log.warning("fitting: non-finite pose dropped")
+                if pose is not None and not (pose.is_finite() and np.isfinite(pose.joints_m).all()
+                                             and pose.scale > 0):  # fmt: skip
+                    # (scale <= 0: a collapsed or mirrored body, which the body model refuses)
+                    why = f"scale {pose.scale:g}" if np.isfinite(pose.scale) and pose.scale <= 0 else "non-finite"
+                    log.warning("fitting: %s pose dropped", why)
                     pose = None
                 if pose is not None and pose.tracking == "lost":
                     # too few keypoints for the fitter itself (min_tracked_keypoints may be
@@ -1481,7 +1484,11 @@ class Pipeline:
             self.metrics.stage("fitting", t1 - t0)
             item.trace.stages_ms["fitting"] = (t1 - t0) * 1e3
             if pose is not None and fcfg.enabled and fcfg.target == "pose":
-                pose = self._filter_pose(pose)
+                try:  # (a fault here must not end the fit thread: no pose would follow)
+                    pose = self._filter_pose(pose)
+                except Exception as e:
+                    _stage_error("filter", e)
+                    pose = None
             state = self.tracking.update(item.timestamp_ns, pose is not None)
             out = None
             if pose is not None:

@@ -4,6 +4,7 @@ through (a behaviour a user would notice), and passes on the code as it is."""
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -71,6 +72,38 @@ def test_the_pose_filter_starts_afresh_on_reacquisition():
     assert [r.tracking for r in on[i - 1:i + 2]] == ["tracking", "reacquired", "tracking"]
     assert on[i].pose.pose_aa[0, 0] == pytest.approx(off[i].pose.pose_aa[0, 0], abs=1e-9)
     assert on[i + 2].pose.pose_aa[0, 0] < off[i + 2].pose.pose_aa[0, 0] - 1e-4
+
+
+class _DegenerateScaleFitter(FakeFitter):
+    """A fitter whose first pose has scale 0 (a degenerate fit), finite otherwise."""
+
+    def fit(self, kp, cameras=None):
+        pose = super().fit(kp, cameras)
+        return dataclasses.replace(pose, scale=0.0) if len(self.fits) == 1 else pose
+
+
+@pytest.mark.parametrize("target", ["pose", "keypoints"])
+def test_a_pose_of_scale_0_is_dropped_and_the_fit_stage_goes_on(target):
+    """The body model refuses scale <= 0 (a ValueError): the pose filter (filter.target "pose")
+    computes the filtered pose's joints with it outside the fitting's try, so a fitter's pose
+    of scale 0 ended the fit thread (no pose after it, the replay never done). Such a pose is
+    dropped like a non-finite one and the stage goes on; none of scale <= 0 reaches a sink."""
+    from mocapd.fitting.toy_body import make_toy_body
+
+    fitter = _DegenerateScaleFitter()
+    fitter.body = make_toy_body()
+    sink = FakeSink(queue_len=100)
+    out = []
+    pipe = Pipeline(config(1, filter={"enabled": True, "target": target}),
+                    make_components(FakeRig(fps=50, n_frames=10, file_time=True), [sink], fitter),
+                    lossless=True, on_result=out.append)  # fmt: skip
+    try:
+        pipe.start()
+        assert pipe.wait_done(10)
+    finally:
+        pipe.stop(2)
+    assert len(out) == 10 and out[0].pose is None and all(r.pose is not None for r in out[1:])
+    assert all(r.pose.scale > 0 for r in out[1:])
 
 
 def _run_lossless(comp, cfg):
