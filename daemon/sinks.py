@@ -474,7 +474,7 @@ class HardwareSink(Sink):
             try:
                 self.driver.open()
                 self.connected = True  # the off is sent below, never an enable or a command
-            except (DeviceError, OSError) as e:
+            except Exception as e:  # noqa: BLE001 - a device fault or not (as _connect): the stop goes on, closed
                 self._error(e)
                 log.warning("output %s: stopping with the link down (%s): no safe-off sent", self.name, e)
         elif self.connected and not self.latch.tripped:
@@ -490,7 +490,7 @@ class HardwareSink(Sink):
         if self.connected:
             try:
                 self.driver.safe_off()
-            except DeviceError as e:
+            except Exception as e:  # noqa: BLE001 - reported; the link is closed whatever happened
                 self._error(e)
         self.driver.close()
         self.connected = False

@@ -859,6 +859,28 @@ def test_a_stop_during_the_back_off_still_sends_the_safe_off(request):
     assert not s.connected and s.driver.link.bus is None
 
 
+def test_a_stop_whose_safe_off_connection_fails_unexpectedly_still_closes_and_ends_the_thread(caplog):
+    """The stop's one connection attempt (link down in a fault's back-off) caught only device
+    faults: a fault that is no device error in open() (what _connect retries as one) escaped
+    _shutdown, the driver was never closed and the sink's thread ended in "crashed"."""
+    s = hw_sink("maestro", 2, rate_hz=50)
+    s._tick(0.0)
+    _lose_the_port(s, 0.02)
+    closes = []
+    close = s.driver.close
+
+    def bad_open():
+        raise ValueError("a value the library refuses")
+
+    s.driver.open = bad_open
+    s.driver.close = lambda: (closes.append(1), close())[1]
+    with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+        s._shutdown(0.2)
+    assert closes and not s.connected
+    assert s.last_error == "ValueError: a value the library refuses"
+    assert any("no safe-off sent" in r.getMessage() for r in caplog.records)
+
+
 def test_an_estop_during_the_stop_s_ease_to_neutral_ends_it_at_once():
     """A clean stop eases to neutral for up to half its timeout; an e-stop meanwhile (the
     operator, during a reload's teardown) switches the actuators off at once: the ease went on
