@@ -47,6 +47,7 @@ precomputed per-pair (3, 207) matrix, so keypoints stay EXACTLY equal to
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -265,8 +266,12 @@ class BodyModel:
             t = np.asarray(trans, np.float64)
             if t.shape not in ((3,), (1, 3), (T, 3)):
                 raise ValueError(f"trans must be (3,) or (T, 3) with T = {T}, got {t.shape}")
-            t = np.broadcast_to(_finite(t, "trans holds").reshape(-1, 3), (T, 3))
-        if scale is not None:
+            _finite(t, "trans holds")
+            if t.shape != (T, 3):
+                t = np.broadcast_to(t.reshape(-1, 3), (T, 3))
+        if scale is not None and np.ndim(scale) == 0 and math.isfinite(v := float(scale)) and v > 0:
+            s = np.full(T, v)  # one number, as every frame's call gives it: checked cheaply
+        elif scale is not None:
             s = np.asarray(scale, np.float64)
             if s.shape not in ((), (1,), (T,)):
                 raise ValueError(f"scale must be a number or (T,) with T = {T}, got {s.shape}")
@@ -378,10 +383,11 @@ class BodyModel:
         """``f(poses, betas, trans, scale)`` over slices of the frames, each ~_CHUNK values of
         ``per_frame`` per frame, into one (T, ...) result: the temporaries of a long sequence
         stay those of a chunk (None when one chunk holds them all: ``f`` is called as is)."""
-        p = self._poses(poses)
-        T, n = p.shape[0], max(1, _CHUNK // max(per_frame, 1))
-        if T <= n:
+        n = max(1, _CHUNK // max(per_frame, 1))
+        if np.size(poses) <= n * N_JOINTS * 3:  # one chunk (a frame's call): poses checked once, by f
             return None
+        p = self._poses(poses)
+        T = p.shape[0]
         b = self._betas(betas, T)
         t, s = self._trans_scale(T, trans, scale)
         out = None
