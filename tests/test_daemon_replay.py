@@ -746,7 +746,18 @@ sys.path[:0] = [{tests!r}, {root!r}]
 from daemon_fakes import FakeRig, FakeSink, make_components
 from mocapd.daemon import cli, replay
 replay.default_components = lambda: make_components(FakeRig(fps=30, file_time=True), [FakeSink()])
-print("starting", flush=True)
+run_replay, seen = replay.run_replay, []
+
+
+def says_when_it_processes(*a, **k):  # the test signals once frames are going through
+    def on_result(r):
+        seen.append(r)
+        if len(seen) == 5:
+            print("processing", flush=True)
+    return run_replay(*a, on_result=on_result, **k)
+
+
+replay.run_replay = says_when_it_processes
 sys.exit(cli.main(sys.argv[1:]))
 """
 
@@ -756,7 +767,6 @@ def test_a_signal_stops_a_replay_and_keeps_what_was_processed(tmp_path, sig):
     """SIGTERM (``timeout``, a job runner, systemd) killed ``mocapd replay`` outright: no
     POSES.npz, the recording cut off; Ctrl-C wrote both. Either now writes what was processed."""
     import signal
-    import time
 
     vid = _videos(tmp_path, 1)[0]
     out = tmp_path / "p.npz"
@@ -765,8 +775,9 @@ def test_a_signal_stops_a_replay_and_keeps_what_was_processed(tmp_path, sig):
     proc = subprocess.Popen([sys.executable, str(script), "replay", str(vid), "--realtime", "--no-outputs",
                              "--out-poses", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert proc.stdout.readline().strip() == "starting"
-        time.sleep(3.0)
+        # (not a fixed sleep: on a loaded machine the replay had not started, or not yet
+        # processed a frame, when the signal came)
+        assert proc.stdout.readline().strip() == "processing"
         proc.send_signal(getattr(signal, sig))
         stdout, stderr = proc.communicate(timeout=30)
     finally:
