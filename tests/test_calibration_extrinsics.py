@@ -195,14 +195,10 @@ def test_cli_extrinsics_refuses_bad_out_and_sources(tmp_path, capsys):
     assert qca.read_text() == "<calibration/>\n"
 
 
-def test_cli_extrinsics_folder_with_a_stray_file_keeps_frames_in_step(tmp_path):
-    """A non-image file in one camera's folder (.DS_Store sorts first) took frame 0's slot:
-    every later image of that camera was paired with the others' next frame (poses ~1 m off)."""
+def _extrinsics_recover_the_rig(tmp_path, cams, args, intr) -> None:
+    """``mocapd calibrate extrinsics`` on the rendered rig's folders gives back its poses."""
     from mocapd.daemon.cli import main
 
-    cams, args, intr = rendered_rig(tmp_path, "charuco", (6, 4))
-    (tmp_path / "c1" / ".DS_Store").write_bytes(b"\0\1")
-    (tmp_path / "c1" / "00_notes.txt").write_text("board on the table\n")
     out = tmp_path / "rig.toml"
     rc = main(["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", "charuco",
                "--corners", "6x4", "--square-mm", "50", "--out", str(out), "--no-progress"])
@@ -210,23 +206,24 @@ def test_cli_extrinsics_folder_with_a_stray_file_keeps_frames_in_step(tmp_path):
     got = load_calibration(out)
     for n, (mm, deg) in relative_errors(cams, got).items():
         assert mm < 15 and deg < 0.5, (n, mm, deg)
+
+
+def test_cli_extrinsics_folder_with_a_stray_file_keeps_frames_in_step(tmp_path):
+    """A non-image file in one camera's folder (.DS_Store sorts first) took frame 0's slot:
+    every later image of that camera was paired with the others' next frame (poses ~1 m off)."""
+    cams, args, intr = rendered_rig(tmp_path, "charuco", (6, 4))
+    (tmp_path / "c1" / ".DS_Store").write_bytes(b"\0\1")
+    (tmp_path / "c1" / "00_notes.txt").write_text("board on the table\n")
+    _extrinsics_recover_the_rig(tmp_path, cams, args, intr)
 
 
 def test_cli_extrinsics_folders_pair_frames_in_natural_name_order(tmp_path):
     """Folders were sorted as text: a camera whose frames are named ``frame5`` .. ``frame10``
     (ffmpeg's unpadded %d) read frame10 first and paired it with the others' first image."""
-    from mocapd.daemon.cli import main
-
     cams, args, intr = rendered_rig(tmp_path, "charuco", (6, 4))
     for f in sorted((tmp_path / "c1").iterdir()):
         f.rename(f.with_name(f"frame{int(f.stem) + 5}.png"))
-    out = tmp_path / "rig.toml"
-    rc = main(["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", "charuco",
-               "--corners", "6x4", "--square-mm", "50", "--out", str(out), "--no-progress"])
-    assert rc == 0
-    got = load_calibration(out)
-    for n, (mm, deg) in relative_errors(cams, got).items():
-        assert mm < 15 and deg < 0.5, (n, mm, deg)
+    _extrinsics_recover_the_rig(tmp_path, cams, args, intr)
 
 
 def test_cli_extrinsics_names_a_camera_that_never_saw_the_board(tmp_path, capsys):

@@ -476,17 +476,7 @@ def test_the_cameras_of_one_take_loop_in_step(tmp_path):
     assert pts == [100 * i for i in range(12)]
 
     # an MCAP of 60 fps frames, replayed with the config's fps at 30: the wrap is 1/60 s
-    from mocapd.drivers.recording import McapRecorder
-
-    syn = CameraConfig(name="c", kind="synthetic", path="toy", width=32, height=24, fps=60, realtime=False)
-    with open_camera(syn) as cam:
-        frames = [cam.read(1.0) for _ in range(6)]
-    import dataclasses
-
-    path = tmp_path / "take.mcap"
-    with McapRecorder(path) as rec:
-        for i, f in enumerate(frames):
-            rec.write_frame(dataclasses.replace(f, timestamp_ns=10**12 + i * 16_666_667))
+    path = _synthetic_take(tmp_path / "take.mcap", "c", 60, 6)
     with open_camera(CameraConfig(name="c", kind="mcap", path=str(path), realtime=False, loop=True,
                                   fps=30)) as cam:  # fmt: skip
         pts = [cam.read(1.0).meta["pts_ns"] for _ in range(10)]
@@ -598,22 +588,28 @@ def test_the_known_lengths_of_a_rig_wrap_together_beside_an_unknown_one(tmp_path
     assert got["a"][10] == got["b"][8] == got["u"][5] == 1000 and got["u"][10] == 2000
 
 
+def _synthetic_take(path, name: str, fps: int, n: int):
+    """An MCAP of ``n`` synthetic 32x24 frames of camera ``name``, ``fps`` apart from t = 1000 s."""
+    import dataclasses
+
+    from mocapd.drivers.recording import McapRecorder
+
+    syn = CameraConfig(name=name, kind="synthetic", path="toy", width=32, height=24, fps=fps, realtime=False)
+    with open_camera(syn) as cam:
+        frames = [cam.read(1.0) for _ in range(n)]
+    with McapRecorder(path) as rec:
+        for i, f in enumerate(frames):
+            rec.write_frame(dataclasses.replace(f, timestamp_ns=10**12 + i * round(1e9 / fps)))
+    return path
+
+
 @pytest.mark.parametrize("cut", [False, True])
 def test_an_mcap_camera_whose_topic_the_recording_lacks_fails_at_open_naming_what_it_has(tmp_path, cut):
     """A [[cameras]] name (or topic) the recording does not hold replayed nothing: `mocapd
     record` wrote an empty take and exited 0, replay -c said nothing of it."""
-    import dataclasses
-
     from mocapd.daemon.errors import DeviceNotAvailable
-    from mocapd.drivers.recording import McapRecorder
 
-    syn = CameraConfig(name="left", kind="synthetic", path="toy", width=32, height=24, fps=30, realtime=False)
-    with open_camera(syn) as cam:
-        frames = [cam.read(1.0) for _ in range(4)]
-    path = tmp_path / "take.mcap"
-    with McapRecorder(path) as rec:
-        for i, f in enumerate(frames):
-            rec.write_frame(dataclasses.replace(f, timestamp_ns=10**12 + i * 33_333_333))
+    path = _synthetic_take(tmp_path / "take.mcap", "left", 30, 4)
     if cut:  # no summary: the readable part is what there is
         path.write_bytes(path.read_bytes()[:-200])
     with pytest.raises(DeviceNotAvailable, match=r"no topic /right/image .*/left/image"):

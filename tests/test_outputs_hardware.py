@@ -392,6 +392,14 @@ def test_other_sinks_carry_on_while_one_port_is_lost():
 
 
 # ---------------------------------------------------------------------- CAN
+def _received(rx) -> list:
+    """Every CAN message the virtual bus ``rx`` holds (until 50 ms pass without one)."""
+    msgs = []
+    while (m := rx.recv(0.05)) is not None:
+        msgs.append(m)
+    return msgs
+
+
 def test_odrive_closed_loop_positions_then_idle(request):
     chan = f"odrive-{request.node.name}"
     rx = can.Bus(chan, interface="virtual")
@@ -403,9 +411,7 @@ def test_odrive_closed_loop_positions_then_idle(request):
             s._tick(t)
             t += 0.01
         s._shutdown(0.2)
-        msgs = []
-        while (m := rx.recv(0.05)) is not None:
-            msgs.append(m)
+        msgs = _received(rx)
     finally:
         rx.shutdown()
     nodes = [c.index for c in s.cfg.channels]
@@ -429,9 +435,7 @@ def test_cubemars_enter_command_exit(request):
             s._tick(t)
             t += 0.01
         s._shutdown(0.1)
-        msgs = []
-        while (m := rx.recv(0.05)) is not None:
-            msgs.append(m)
+        msgs = _received(rx)
     finally:
         rx.shutdown()
     motor = s.cfg.channels[0].index
@@ -849,9 +853,7 @@ def test_a_stop_during_the_back_off_still_sends_the_safe_off(request):
         while rx.recv(0.0) is not None:
             pass
         s._shutdown(0.2)
-        msgs = []
-        while (m := rx.recv(0.05)) is not None:
-            msgs.append(m)
+        msgs = _received(rx)
     finally:
         rx.shutdown()
     nodes = [c.index for c in s.cfg.channels]
