@@ -463,11 +463,12 @@ def main(args) -> int:
     _save(out_path, out)
     lost = int(np.count_nonzero(out["tracking"] == "lost"))
     err_txt = f"mean keypoint error {1e3 * mean_err:.1f} mm" if lost < T else "no keypoint error (no frame fitted)"
-    start_txt = (f"; start-up {startup:.2f} s (the fitting kernels loaded or compiled, the passes' "
-                 "fitters built; not in the per-frame time)" if startup >= 0.1 else "")  # fmt: skip
+    # (the path written stays the line's end, where the README and scripts find it)
+    start_txt = (f"start-up {startup:.2f} s apart (the fitting kernels loaded or compiled, the passes' "
+                 "fitters built); " if startup >= 0.1 else "")  # fmt: skip
     print(
         f"fitted {T} frames with body {body.name!r} in {dt:.2f} s ({1e3 * dt / max(T, 1):.2f} ms/frame); "
-        f"{err_txt} -> {out_path}{start_txt}"
+        f"{start_txt}{err_txt} -> {out_path}"
     )
     if lost:
         how = ("hold the previous pose" if args.no_smooth
