@@ -197,3 +197,41 @@ def test_render_every_0_still_gives_the_final_render(tmp_path, scene_file):
     out = tmp_path / "job"
     run_job(scene_file, out, refine_cfg(tmp_path), overrides=dict(TINY, render_every=0), show_progress=False)
     assert [p.name for p in (out / "renders").iterdir()] == ["final.png"]
+
+
+def test_out_in_a_folder_of_other_files_is_refused_and_loses_nothing(tmp_path, scene_file):
+    """`mocapd refine take.mcap --out D` where D holds the user's files (not a job's folder):
+    the job replaced D/report.json and D/renders/final.png and deleted a D/result.json.tmp."""
+    from mocapd.daemon.errors import RecordingError
+    from mocapd.fitting.anerf.job import run_job
+
+    out = tmp_path / "mine"
+    (out / "renders").mkdir(parents=True)
+    theirs = {out / "report.json": "mine", out / "renders" / "final.png": "mine", out / "result.json.tmp": "mine",
+              out / "toy.refined.bvh.tmp": "mine", out / "notes.txt": "mine"}
+    for p, t in theirs.items():
+        p.write_text(t)
+    with pytest.raises(RecordingError) as e:
+        run_job(scene_file, out, refine_cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert str(out) in str(e.value) and "other files" in str(e.value)
+    assert {p: p.read_text() for p in theirs} == theirs
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "renders", "report.json", "result.json.tmp",
+                                                     "toy.refined.bvh.tmp"]
+    # an empty folder, and a job's own folder (a rerun), are the job's
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert run_job(scene_file, empty, refine_cfg(tmp_path), overrides=TINY, show_progress=False)["finished"]
+    assert run_job(scene_file, empty, refine_cfg(tmp_path), overrides=TINY, show_progress=False)["finished"]
+
+
+def test_out_naming_a_file_says_so(tmp_path, scene_file):
+    """`--out take.mcap` (the recording itself): "cannot write the job's output folder: File exists"."""
+    from mocapd.daemon.errors import RecordingError
+    from mocapd.fitting.anerf.job import run_job
+
+    f = tmp_path / "take.mcap"
+    f.write_bytes(b"precious")
+    with pytest.raises(RecordingError) as e:
+        run_job(scene_file, f, refine_cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert str(f) in str(e.value) and "not a folder" in str(e.value)
+    assert f.read_bytes() == b"precious"

@@ -482,6 +482,13 @@ def copy_with_refined(recording: Path, dst: Path, poses: list, meta: dict[str, s
     os.replace(tmp, dst)
 
 
+def _holds_files(folder: Path) -> bool:
+    try:
+        return any(folder.iterdir())
+    except OSError:  # unreadable: named by _writable_folder, or the job's first read
+        return False
+
+
 def _writable_folder(out: Path) -> None:
     """Create the job's output folder and prove it takes a file; RecordingError naming it if not."""
     from mocapd.daemon.writable import write_problem
@@ -505,6 +512,14 @@ def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | N
     out = Path(out_dir)
     dev = pick_device(device or cfg.device)  # a device this machine lacks: before anything else
     made = not out.exists()
+    if out.exists() and not out.is_dir():  # e.g. --out naming the recording itself
+        raise RecordingError(f"{out}: not a folder (a job's outputs go into a folder of their own)")
+    if not made and not (out / "job.lock").exists() and _holds_files(out):
+        # the job replaces its report.json, result.json, renders/, checkpoint.pt, <stem>.refined.*
+        # in its folder: a folder of other files (never a job's: no job.lock) is not given to it
+        raise RecordingError(f"{out}: the folder holds other files and is no refine job's folder (no job.lock); "
+                             "the job would replace its report.json, result.json, renders/ and checkpoint.pt: "
+                             "give a new or empty folder")
     _writable_folder(out)
     try:
         with _folder_lock(out):
