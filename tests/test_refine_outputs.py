@@ -235,3 +235,22 @@ def test_out_naming_a_file_says_so(tmp_path, scene_file):
         run_job(scene_file, f, refine_cfg(tmp_path), overrides=TINY, show_progress=False)
     assert str(f) in str(e.value) and "not a folder" in str(e.value)
     assert f.read_bytes() == b"precious"
+
+
+def test_a_rerun_afresh_leaves_no_renders_of_the_earlier_run(tmp_path, scene_file):
+    """A rerun in the job's folder with other settings (fewer iterations) starts afresh, but
+    renders/ still held the earlier run's step_000003.png and step_000004.png beside its own."""
+    from mocapd.fitting.anerf.job import run_job
+
+    cfg = refine_cfg(tmp_path)
+    out = tmp_path / "job"
+    run_job(scene_file, out, cfg, overrides=dict(TINY, render_every=1), show_progress=False)
+    assert (out / "renders" / "step_000004.png").is_file()
+    run_job(scene_file, out, cfg, overrides=dict(TINY, render_every=1, iters=2), show_progress=False)
+    assert sorted(p.name for p in (out / "renders").iterdir()) == ["final.png", "step_000001.png",
+                                                                   "step_000002.png"]
+    # a resume keeps the renders of the steps before its checkpoint
+    run_job(scene_file, out, cfg, overrides=dict(TINY, render_every=1), show_progress=False, stop_at=2)
+    run_job(scene_file, out, cfg, overrides=dict(TINY, render_every=1), show_progress=False)
+    assert sorted(p.name for p in (out / "renders").iterdir()) == ["final.png", *(f"step_00000{i}.png"
+                                                                                 for i in range(1, 5))]

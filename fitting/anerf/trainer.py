@@ -455,7 +455,11 @@ class ANeRFTrainer:
         and returns unfinished (a worker asked to stop), to be resumed later."""
         from tqdm import tqdm
 
-        self.load_checkpoint()
+        if not self.load_checkpoint():
+            # a fresh start in a job's folder: an earlier run's step renders (other settings,
+            # more steps) are not this run's (its final render stays with its outputs until replaced)
+            for p in (self.out / "renders").glob("step_*.png"):
+                p.unlink(missing_ok=True)
         end = self.s.iters if stop_at is None else min(stop_at, self.s.iters)
         bar = tqdm(total=self.s.iters, initial=self.step, desc="A-NeRF", unit="it", disable=not show_progress,
                    dynamic_ncols=True)
