@@ -254,3 +254,22 @@ def test_a_rerun_afresh_leaves_no_renders_of_the_earlier_run(tmp_path, scene_fil
     run_job(scene_file, out, cfg, overrides=dict(TINY, render_every=1), show_progress=False)
     assert sorted(p.name for p in (out / "renders").iterdir()) == ["final.png", *(f"step_00000{i}.png"
                                                                                  for i in range(1, 5))]
+
+
+def test_a_job_whose_poses_never_move_says_so(tmp_path, scene_file, caplog):
+    """`mocapd refine take.mcap --iters 30` with the CPU preset (poses fixed for 300 steps):
+    the "refined" files held the realtime poses unchanged, and nothing said why."""
+    import logging
+
+    from mocapd.fitting.anerf.job import run_job
+
+    with caplog.at_level(logging.WARNING):
+        res = run_job(scene_file, tmp_path / "job", refine_cfg(tmp_path), overrides=dict(TINY, pose_start=10),
+                      show_progress=False)
+    assert res["finished"] and res["report"]["pose_active_from"] is None
+    msgs = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert any("pose_start" in m and "realtime" in m for m in msgs), msgs
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):  # released: no such warning
+        run_job(scene_file, tmp_path / "job2", refine_cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert not [r for r in caplog.records if "pose_start" in r.getMessage()]

@@ -489,6 +489,13 @@ class ANeRFTrainer:
             bar.close()
         if self.step < self.s.iters:
             return {"step": self.step, "finished": False}
+        if self.pose_active_from is None or self.pose_active_from >= self.s.iters:  # a refinement that was none
+            why = (f"{self.s.iters} iterations end before pose_start = {self.s.pose_start}"
+                   if self.s.iters <= self.s.pose_start else
+                   f"the photometric PSNR ({self.ema_psnr:.1f} dB) never beat the background alone "
+                   f"({self.bg_psnr:.1f} dB) by pose_gate_psnr = {self.s.pose_gate_psnr:g} dB")
+            log.warning("the poses were never released (%s): the refined poses are the realtime ones; "
+                        "more iterations (--iters) refine them", why)
         return self.report()
 
     # ------------------------------------------------------------ outputs
