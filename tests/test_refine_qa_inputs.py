@@ -351,3 +351,16 @@ def test_refine_body_resolves_against_the_config_folder(tmp_path, toy_body_file)
     with pytest.raises(ConfigError, match="refine.body.*nobody.npz"):
         cli_refine._cfg(p.parse_args(["worker", "-c", str(d / "c.toml")]))
     cli_refine._cfg(p.parse_args(["status", "-c", str(d / "c.toml")]))  # the queue can still be looked at
+
+
+def test_a_poses_npz_given_to_refine_says_what_refine_takes(tmp_path):
+    """`mocapd refine poses.npz` (replay writes one beside the recording): the error was
+    "not a refine scene (KeyError: 'header is not a file in the archive')"."""
+    from mocapd.fitting.anerf.job import run_job
+
+    poses = tmp_path / "poses.npz"
+    np.savez(poses, poses=np.zeros((3, 72)))
+    with pytest.raises(RecordingError) as e:
+        run_job(poses, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, show_progress=False)
+    msg = str(e.value)
+    assert str(poses) in msg and "not a refine scene" in msg and "KeyError" not in msg and ".mcap" in msg

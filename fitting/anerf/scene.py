@@ -30,7 +30,11 @@ def read_scene_header(path: str | Path) -> dict:
     try:
         with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # (np.load's own file
             header = json.loads(str(z["header"]))  # stays open when the zip is corrupt)
-    except (OSError, KeyError, ValueError, EOFError, TypeError, AttributeError, zipfile.BadZipFile) as e:
+    except KeyError as e:  # an npz, but of other arrays (a replay's poses.npz, an AMASS take)
+        raise RecordingError(f"{path}: not a refine scene (an npz without a scene header: a poses or AMASS "
+                             "file?); refine takes a recording (.mcap, e.g. `mocapd replay --out-recording`) "
+                             "or a saved scene") from e
+    except (OSError, ValueError, EOFError, TypeError, AttributeError, zipfile.BadZipFile) as e:
         # (TypeError / AttributeError: an .npy under an .npz name loads as an array)
         raise RecordingError(f"{path}: not a refine scene ({type(e).__name__}: {e})") from e
     if not isinstance(header, dict) or header.get("kind") != SCENE_KIND:
