@@ -513,7 +513,7 @@ def run_job(input_path: str | Path, out_dir: str | Path, cfg, *, device: str | N
     dev = pick_device(device or cfg.device)  # a device this machine lacks: before anything else
     made = not out.exists()
     if out.exists() and not out.is_dir():  # e.g. --out naming the recording itself
-        raise RecordingError(f"{out}: not a folder (a job's outputs go into a folder of their own)")
+        raise RecordingError(f"{out}: cannot be the job's output folder: a file, not a folder")
     if not made and not (out / "job.lock").exists() and _holds_files(out):
         # the job replaces its report.json, result.json, renders/, checkpoint.pt, <stem>.refined.*
         # in its folder: a folder of other files (never a job's: no job.lock) is not given to it
