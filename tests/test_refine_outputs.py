@@ -197,3 +197,79 @@ def test_render_every_0_still_gives_the_final_render(tmp_path, scene_file):
     out = tmp_path / "job"
     run_job(scene_file, out, refine_cfg(tmp_path), overrides=dict(TINY, render_every=0), show_progress=False)
     assert [p.name for p in (out / "renders").iterdir()] == ["final.png"]
+
+
+def test_out_in_a_folder_of_other_files_is_refused_and_loses_nothing(tmp_path, scene_file):
+    """`mocapd refine take.mcap --out D` where D holds the user's files (not a job's folder):
+    the job replaced D/report.json and D/renders/final.png and deleted a D/result.json.tmp."""
+    from mocapd.daemon.errors import RecordingError
+    from mocapd.fitting.anerf.job import run_job
+
+    out = tmp_path / "mine"
+    (out / "renders").mkdir(parents=True)
+    theirs = {out / "report.json": "mine", out / "renders" / "final.png": "mine", out / "result.json.tmp": "mine",
+              out / "toy.refined.bvh.tmp": "mine", out / "notes.txt": "mine"}
+    for p, t in theirs.items():
+        p.write_text(t)
+    with pytest.raises(RecordingError) as e:
+        run_job(scene_file, out, refine_cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert str(out) in str(e.value) and "other files" in str(e.value)
+    assert {p: p.read_text() for p in theirs} == theirs
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt", "renders", "report.json", "result.json.tmp",
+                                                     "toy.refined.bvh.tmp"]
+    # an empty folder, and a job's own folder (a rerun), are the job's
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert run_job(scene_file, empty, refine_cfg(tmp_path), overrides=TINY, show_progress=False)["finished"]
+    assert run_job(scene_file, empty, refine_cfg(tmp_path), overrides=TINY, show_progress=False)["finished"]
+
+
+def test_out_naming_a_file_says_so(tmp_path, scene_file):
+    """`--out take.mcap` (the recording itself): "cannot write the job's output folder: File exists"."""
+    from mocapd.daemon.errors import RecordingError
+    from mocapd.fitting.anerf.job import run_job
+
+    f = tmp_path / "take.mcap"
+    f.write_bytes(b"precious")
+    with pytest.raises(RecordingError) as e:
+        run_job(scene_file, f, refine_cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert str(f) in str(e.value) and "not a folder" in str(e.value)
+    assert f.read_bytes() == b"precious"
+
+
+def test_a_rerun_afresh_leaves_no_renders_of_the_earlier_run(tmp_path, scene_file):
+    """A rerun in the job's folder with other settings (fewer iterations) starts afresh, but
+    renders/ still held the earlier run's step_000003.png and step_000004.png beside its own."""
+    from mocapd.fitting.anerf.job import run_job
+
+    cfg = refine_cfg(tmp_path)
+    out = tmp_path / "job"
+    run_job(scene_file, out, cfg, overrides=dict(TINY, render_every=1), show_progress=False)
+    assert (out / "renders" / "step_000004.png").is_file()
+    run_job(scene_file, out, cfg, overrides=dict(TINY, render_every=1, iters=2), show_progress=False)
+    assert sorted(p.name for p in (out / "renders").iterdir()) == ["final.png", "step_000001.png",
+                                                                   "step_000002.png"]
+    # a resume keeps the renders of the steps before its checkpoint
+    run_job(scene_file, out, cfg, overrides=dict(TINY, render_every=1), show_progress=False, stop_at=2)
+    run_job(scene_file, out, cfg, overrides=dict(TINY, render_every=1), show_progress=False)
+    assert sorted(p.name for p in (out / "renders").iterdir()) == ["final.png", *(f"step_00000{i}.png"
+                                                                                 for i in range(1, 5))]
+
+
+def test_a_job_whose_poses_never_move_says_so(tmp_path, scene_file, caplog):
+    """`mocapd refine take.mcap --iters 30` with the CPU preset (poses fixed for 300 steps):
+    the "refined" files held the realtime poses unchanged, and nothing said why."""
+    import logging
+
+    from mocapd.fitting.anerf.job import run_job
+
+    with caplog.at_level(logging.WARNING):
+        res = run_job(scene_file, tmp_path / "job", refine_cfg(tmp_path), overrides=dict(TINY, pose_start=10),
+                      show_progress=False)
+    assert res["finished"] and res["report"]["pose_active_from"] is None
+    msgs = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert any("pose_start" in m and "realtime" in m for m in msgs), msgs
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):  # released: no such warning
+        run_job(scene_file, tmp_path / "job2", refine_cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert not [r for r in caplog.records if "pose_start" in r.getMessage()]

@@ -455,7 +455,11 @@ class ANeRFTrainer:
         and returns unfinished (a worker asked to stop), to be resumed later."""
         from tqdm import tqdm
 
-        self.load_checkpoint()
+        if not self.load_checkpoint():
+            # a fresh start in a job's folder: an earlier run's step renders (other settings,
+            # more steps) are not this run's (its final render stays with its outputs until replaced)
+            for p in (self.out / "renders").glob("step_*.png"):
+                p.unlink(missing_ok=True)
         end = self.s.iters if stop_at is None else min(stop_at, self.s.iters)
         bar = tqdm(total=self.s.iters, initial=self.step, desc="A-NeRF", unit="it", disable=not show_progress,
                    dynamic_ncols=True)
@@ -485,6 +489,13 @@ class ANeRFTrainer:
             bar.close()
         if self.step < self.s.iters:
             return {"step": self.step, "finished": False}
+        if self.pose_active_from is None or self.pose_active_from >= self.s.iters:  # a refinement that was none
+            why = (f"{self.s.iters} iterations end before pose_start = {self.s.pose_start}"
+                   if self.s.iters <= self.s.pose_start else
+                   f"the photometric PSNR ({self.ema_psnr:.1f} dB) never beat the background alone "
+                   f"({self.bg_psnr:.1f} dB) by pose_gate_psnr = {self.s.pose_gate_psnr:g} dB")
+            log.warning("the poses were never released (%s): the refined poses are the realtime ones; "
+                        "more iterations (--iters) refine them", why)
         return self.report()
 
     # ------------------------------------------------------------ outputs
