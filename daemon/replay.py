@@ -38,6 +38,7 @@ from mocapd.daemon.config import Config, load_config, validate_dict
 from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.daemon.pipeline import Components, FrameResult, Pipeline, default_components
 from mocapd.daemon.writable import same_file, save_npz_deterministic, write_problem
+from mocapd.drivers.outputs.timegrid import snap_rate
 from mocapd.fitting.types import N_KP
 
 log = logging.getLogger("mocapd.replay")
@@ -214,7 +215,7 @@ def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float
             frame = r.pose.frame
     if fps is None:
         d = np.diff(ts)
-        fps = float(1e9 / np.median(d)) if d.size and np.median(d) > 0 else 0.0
+        fps = snap_rate(float(1e9 / np.median(d))) if d.size and np.median(d) > 0 else 0.0
     return {
         "poses": poses, "betas": betas, "trans": trans, "scale": scale, "kp2d": kp2d, "kp2d_conf": kp2d_conf,
         "kp3d": kp3d, "kp3d_conf": kp3d_conf, "timestamps_ns": ts, "tracking": tracking,

@@ -662,7 +662,8 @@ def test_amass_frames_are_on_the_same_uniform_grid_as_bvh(tmp_path):
     assert list(np.nonzero(z["filled"])[0]) == [12, 13, 30] and len(parse_bvh((tmp_path / "g.bvh").read_text())[2]) == 50
     np.testing.assert_allclose(z["poses"][keep], [p.pose_aa.ravel() for p in poses], atol=1e-12)
     np.testing.assert_allclose(z["trans"][12], z["trans"][11] + (z["trans"][14] - z["trans"][11]) / 3, atol=1e-12)
-    np.testing.assert_allclose(np.diff(z["timestamps_ns"]), dt, atol=1)
+    # (the grid is 60 fps exactly, the stamps 16666667 ns apart: ~0.3 ns a frame between them)
+    np.testing.assert_allclose(np.diff(z["timestamps_ns"]), dt, atol=20)
     # the writer says what it wrote: the grid's frames and rate, not the poses received
     # (the log said 1757 frames for a file of 1769; audit)
     assert aw.frames == 47 and aw.written[:2] == (50, 3) and aw.written[2] == pytest.approx(60.0, rel=1e-6)
@@ -775,3 +776,15 @@ def test_a_file_sink_never_overwrites_an_earlier_take(tmp_path, kind, name):
             assert len(parse_bvh(p.read_text())[2]) == n
         else:
             assert np.load(p)["poses"].shape == (n, 72)
+
+
+@pytest.mark.parametrize("fps,want", [(60.0, 60.0), (30000 / 1001, 30000 / 1001), (25.0, 25.0), (59.94, 60000 / 1001)])
+def test_the_grid_rate_from_nanosecond_stamps_is_the_rate_they_stand_for(fps, want):
+    """60 fps stamped in whole nanoseconds measured 59.9999988 (AMASS mocap_framerate, BVH Frame
+    Time, replay's POSES.npz): a reader's int() took it for 59. A clock 50 ppm off is kept."""
+    from mocapd.drivers.outputs.timegrid import grid_spacing, snap_rate
+
+    t = np.array([round(i * 1e9 / fps) for i in range(40)], dtype=np.int64)
+    assert 1.0 / grid_spacing(t) == pytest.approx(want, rel=1e-12)
+    assert snap_rate(60.0 * (1 + 5e-5)) == 60.0 * (1 + 5e-5)
+    assert snap_rate(1e9 / 16_666_667) == 60.0 and snap_rate(1e9 / 16_666_666) == 60.0

@@ -34,7 +34,21 @@ def grid_spacing(t_ns: Sequence[int], fps: float | None = None) -> float:
     if not len(d):
         return 1.0 / 30.0
     n = round((t[-1] - t[0]) / float(np.median(d)))
-    return (t[-1] - t[0]) / n if n >= 1 else float(np.median(d))
+    return 1.0 / snap_rate(n / (t[-1] - t[0]) if n >= 1 else 1.0 / float(np.median(d)))
+
+
+SNAP_REL = 2e-6  # a rate this close to a whole or an NTSC (n * 1000 / 1001) rate is that rate
+
+
+def snap_rate(fps: float) -> float:
+    """``fps`` estimated from whole-nanosecond timestamps, as the rate it stands for when it is
+    within :data:`SNAP_REL` of a whole number or of an NTSC rate (n * 1000 / 1001): 60 fps
+    stamped in ns measures 59.9999988, which a reader's ``int()`` takes for 59. A real clock's
+    offset (tens of ppm) is left as measured, so the grid keeps to the stamps."""
+    for c in (round(fps), round(fps * 1.001) / 1.001):
+        if c > 0 and abs(fps - c) <= SNAP_REL * c:
+            return float(c)
+    return float(fps)
 
 
 class GridResampler:
