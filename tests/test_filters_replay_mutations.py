@@ -45,21 +45,24 @@ def test_a_one_euro_filter_fed_another_shape_starts_afresh_at_that_value():
     assert np.all(f(x + 1, 30 * MS) < x + 1)  # and smooths from there
 
 
-def _poses(filter_cfg):
-    from mocapd.fitting.toy_body import make_toy_body
-
-    fitter = FakeFitter()
-    fitter.body = make_toy_body()
+def _run_lossless(comp, cfg):
     out = []
-    pipe = Pipeline(config(1, filter=filter_cfg),
-                    make_components(GapRig(fps=50, n_frames=70, file_time=True), [FakeSink(queue_len=100)], fitter),
-                    lossless=True, on_result=out.append)  # fmt: skip
+    pipe = Pipeline(cfg, comp, lossless=True, on_result=out.append)
     try:
         pipe.start()
         assert pipe.wait_done(10)
     finally:
         pipe.stop(2)
-    return out
+    return out, pipe.stats()
+
+
+def _poses(filter_cfg):
+    from mocapd.fitting.toy_body import make_toy_body
+
+    fitter = FakeFitter()
+    fitter.body = make_toy_body()
+    comp = make_components(GapRig(fps=50, n_frames=70, file_time=True), [FakeSink(queue_len=100)], fitter)
+    return _run_lossless(comp, config(1, filter=filter_cfg))[0]
 
 
 def test_the_pose_filter_starts_afresh_on_reacquisition():
@@ -92,29 +95,10 @@ def test_a_pose_of_scale_0_is_dropped_and_the_fit_stage_goes_on(target):
 
     fitter = _DegenerateScaleFitter()
     fitter.body = make_toy_body()
-    sink = FakeSink(queue_len=100)
-    out = []
-    pipe = Pipeline(config(1, filter={"enabled": True, "target": target}),
-                    make_components(FakeRig(fps=50, n_frames=10, file_time=True), [sink], fitter),
-                    lossless=True, on_result=out.append)  # fmt: skip
-    try:
-        pipe.start()
-        assert pipe.wait_done(10)
-    finally:
-        pipe.stop(2)
+    comp = make_components(FakeRig(fps=50, n_frames=10, file_time=True), [FakeSink(queue_len=100)], fitter)
+    out, _ = _run_lossless(comp, config(1, filter={"enabled": True, "target": target}))
     assert len(out) == 10 and out[0].pose is None and all(r.pose is not None for r in out[1:])
     assert all(r.pose.scale > 0 for r in out[1:])
-
-
-def _run_lossless(comp, cfg):
-    out = []
-    pipe = Pipeline(cfg, comp, lossless=True, on_result=out.append)
-    try:
-        pipe.start()
-        assert pipe.wait_done(10)
-    finally:
-        pipe.stop(2)
-    return out, pipe.stats()
 
 
 def test_the_jump_gate_starts_afresh_when_the_lifted_view_changes():
