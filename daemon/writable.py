@@ -16,7 +16,7 @@ import numpy as np
 
 from mocapd.daemon.errors import MocapError
 
-__all__ = ["replace_atomically", "save_npz_deterministic", "same_file", "write_problem"]
+__all__ = ["npz_path", "replace_atomically", "save_npz_deterministic", "same_file", "write_problem"]
 
 
 def same_file(out: str | Path, other: str | Path | None) -> bool:
@@ -49,6 +49,13 @@ def write_problem(folder: str | Path, create: bool = True) -> str | None:
     except OSError as e:
         return str(e.strerror or e)
     return None
+
+
+def npz_path(out: str | Path) -> Path:
+    """The file an ``--out`` of an npz writer names: ``.npz`` appended when the name does not
+    end in it (in any case), as the verbs print and write it (``mocapd fit``, ``keypoints``)."""
+    p = Path(out).expanduser()
+    return p if p.suffix.lower() == ".npz" else p.with_name(p.name + ".npz")
 
 
 def replace_atomically(path: str | Path, write) -> Path:

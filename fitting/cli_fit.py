@@ -190,18 +190,19 @@ def output_path(out) -> Path:
     """The path ``--out`` names, checked before any fitting: ``.npz`` appended when the name
     does not end in it (numpy would append it silently); its folder must exist and take a
     new file. Raises MocapError naming ``--out``."""
-    p = Path(out).expanduser()
-    if p.is_dir():
-        raise MocapError(f"--out {out}: is a folder; give a file name such as {p / 'fit.npz'}")
-    if p.suffix.lower() != ".npz":
-        p = p.with_name(p.name + ".npz")
+    from mocapd.daemon.writable import npz_path, write_problem
+
+    given = Path(out).expanduser()
+    if given.is_dir():
+        raise MocapError(f"--out {out}: is a folder; give a file name such as {given / 'fit.npz'}")
+    p = npz_path(given)
+    if p != given:
         log.info("--out %s: writing %s", out, p)
         if p.is_dir():
             raise MocapError(f"--out {out}: {p} is a folder")
     folder = p.parent
     if not folder.is_dir():
         raise MocapError(f"--out {out}: folder {folder} does not exist")
-    from mocapd.daemon.writable import write_problem
 
     if (why := write_problem(folder)) is not None:
         raise MocapError(f"--out {out}: cannot write in folder {folder} ({why})")

@@ -181,13 +181,12 @@ def _check_outputs(args, src: Path) -> tuple[Path, Path | None]:
     naming the input truncated the video being read; --out without .npz printed a name
     numpy had not written, and a folder became ``folder.npz`` beside it)."""
     from mocapd.daemon.errors import MocapError
-    from mocapd.daemon.writable import same_file, write_problem
+    from mocapd.daemon.writable import npz_path, same_file, write_problem
 
     out = Path(args.out).expanduser()
     if out.is_dir():
         raise MocapError(f"--out {args.out}: is a folder; give a file name such as {out / 'kp.npz'}")
-    if out.suffix != ".npz":  # (as numpy: case-sensitive)
-        out = out.with_name(out.name + ".npz")
+    out = npz_path(out)  # (written through a file object: numpy appends nothing more)
     paths = [("--out", args.out, out, "kp.npz")]
     if args.overlay:
         paths.append(("--overlay", args.overlay, Path(args.overlay).expanduser(), "kp.mp4"))
@@ -293,22 +292,29 @@ def main(args) -> int:
             if videos else ""
         log.error("no frames read from %s%s", src, hint)
         return 2
+    arrays = dict(
+        kp2d=np.asarray(rows["kp2d"], np.float64),
+        conf=np.asarray(rows["conf"], np.float64),
+        kp3d=np.asarray(rows["kp3d"], np.float64),
+        timestamps_ns=np.asarray(rows["timestamps_ns"], np.int64),
+        found=np.asarray(rows["found"], bool),
+        presence=np.asarray(rows["presence"], np.float64),
+        rel_depth=np.asarray(rows["rel_depth"], np.float64),
+        camera=np.asarray(cam.name),
+        K=cam.K,
+        dist=np.asarray(cam.dist, np.float64),
+        size_wh=np.asarray(cam.size_wh),
+        keypoint_names=np.asarray(HALPE_26),
+    )
+
+    def write(tmp):
+        with open(tmp, "wb") as fh:  # (a path would get numpy's own .npz appended)
+            np.savez_compressed(fh, **arrays)
+
+    from mocapd.daemon.writable import replace_atomically
+
     try:
-        np.savez_compressed(
-            out,
-            kp2d=np.asarray(rows["kp2d"], np.float64),
-            conf=np.asarray(rows["conf"], np.float64),
-            kp3d=np.asarray(rows["kp3d"], np.float64),
-            timestamps_ns=np.asarray(rows["timestamps_ns"], np.int64),
-            found=np.asarray(rows["found"], bool),
-            presence=np.asarray(rows["presence"], np.float64),
-            rel_depth=np.asarray(rows["rel_depth"], np.float64),
-            camera=np.asarray(cam.name),
-            K=cam.K,
-            dist=np.asarray(cam.dist, np.float64),
-            size_wh=np.asarray(cam.size_wh),
-            keypoint_names=np.asarray(HALPE_26),
-        )
+        replace_atomically(out, write)
     except OSError as e:
         from mocapd.daemon.errors import MocapError
 
