@@ -885,16 +885,11 @@ def kama(body, kp3d, conf, betas=None) -> tuple[np.ndarray, float, np.ndarray]:
     if np.size(conf) != N_KP:
         raise ValueError(f"conf must be ({N_KP},), got {np.shape(conf)}")
     if betas is not None:
-        b = np.asarray(betas, dtype=np.float64)
-        if b.ndim != 1 and not (b.ndim == 2 and b.shape[0] == 1):
-            raise ValueError(f"betas must be (B,), got {b.shape}")
-        b = b.ravel()
-        if not np.isfinite(b).all():
-            raise ValueError("betas hold NaN or inf")
-        n = body.n_betas
-        if b.size > n and np.any(b[n:] != 0):  # (the kinematics drop them: the fit would not be the body's)
-            raise ValueError(f"{b.size} betas given, the model has {n} (the extra ones must be 0)")
-        betas = b
+        if np.ndim(betas) != 1 and not (np.ndim(betas) == 2 and np.shape(betas)[0] == 1):
+            raise ValueError(f"betas must be (B,), got {np.shape(betas)}")
+        # the body model's own checks (finite; extra ones 0: the kinematics drop them, so the fit
+        # would not be the body's), padded to its B
+        betas = body._betas(betas)
     k = _CACHE.get(body)
     if k is None:
         k = _CACHE[body] = Kama(body)
