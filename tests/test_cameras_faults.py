@@ -72,6 +72,11 @@ def test_v4l2_unplug_replug_recovers_and_reports_once(v4l2_world, caplog):
         assert len(back) == 30, "camera did not come back on its own"
         seqs = [f.seq for f in back]
         assert seqs == sorted(seqs) and cam.stats.reconnects >= 1
+        # the recovery is reported once the camera has been up read_timeout_s; on a loaded
+        # machine a stall of more than read_timeout_s in those 30 frames reopens it once more
+        t_end = time.monotonic() + 3.0
+        while not warnings_of(caplog, "recovered") and time.monotonic() < t_end:
+            cam.read(0.1)
         attempts = cam.stats.open_attempts
     # reported once (one warning for the failure, one for the recovery), not in a spin
     assert len(warnings_of(caplog, "failed")) == 1
