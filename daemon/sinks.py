@@ -269,7 +269,7 @@ class HardwareSink(Sink):
         self.safety = SafetyLayer(retargeter.neutral, retargeter.lo, retargeter.hi, retargeter.max_speed,
                                   hold_s=cfg.hold_s, watchdog_s=cfg.watchdog_s, ramp_s=cfg.ramp_s,
                                   ease_fraction=cfg.ease_fraction, max_dt=max(2.5 * self.period, 0.02),
-                                  latch=self.latch)
+                                  latch=self.latch, period=getattr(retargeter, "period", None))
         self.connected = False
         self.reconnects = 0
         self.sent = 0

@@ -11,7 +11,10 @@ angle of that joint's *local* rotation (relative to its parent, as in
     command = offset + gain * sign * angle          (command units: us/deg/rad/turns)
 
 The result is *raw*: it may lie outside the limits or be NaN when the pose is.
-The safety layer (:mod:`mocapd.drivers.outputs.safety`) clamps and slews it.
+``euler_*`` and ``twist`` angles wrap at ±π; ``period`` (command units per turn) lets the
+safety layer unwrap them against the previous command, so a turn past ±180° stays
+continuous. ``swing_*`` and ``axis`` are components of a rotation vector, not angles with a
+period: they are left as they are (period 0). The safety layer (:mod:`mocapd.drivers.outputs.safety`) clamps and slews it.
 No rig needs code: a new robot is a new config.
 """
 
@@ -44,7 +47,7 @@ class Retargeter:
     """Maps a (24, 3) local axis-angle pose to (C,) commands for C channels.
 
     Vectorised per angle kind, so a 24-channel rig costs a few numpy calls.
-    Attributes ``neutral``, ``lo``, ``hi``, ``max_speed`` are (C,) arrays that
+    Attributes ``neutral``, ``lo``, ``hi``, ``max_speed``, ``period`` are (C,) arrays that
     the safety layer takes.
     """
 
@@ -60,6 +63,9 @@ class Retargeter:
         self.lo = np.array([c.min for c in self.channels], dtype=np.float64)
         self.hi = np.array([c.max for c in self.channels], dtype=np.float64)
         self.max_speed = np.array([c.max_speed for c in self.channels], dtype=np.float64)
+        # command units per turn of an angle that wraps at +-pi (euler, twist); 0: not an angle
+        self.period = np.array([abs(s) * 2.0 * math.pi if c.angle.startswith("euler_") or c.angle == "twist"
+                                else 0.0 for s, c in zip(self.scale, self.channels, strict=True)])
         axes = np.array([c.axis for c in self.channels], dtype=np.float64)
         self.axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
         # group channels by how their angle is computed

@@ -18,11 +18,18 @@ bounds the schema enforces). What it guarantees, per channel and per tick:
   signal handler) latches until cleared; while tripped ``step`` returns None
   and the sink puts the hardware in its safe-off state (torque off, idle, no
   pulses). After a clear, output resumes from the last command sent, ramped;
-- **start-up ramp**: output starts at neutral and blends to the target over
-  ``ramp_s`` from the first fresh target (also after a reconnect, since the
+- **start-up ramp**: output starts at neutral (or where the sink read the actuators to
+  be: :meth:`SafetyLayer.reset`, :meth:`SafetyLayer.resume_from`) and blends to the
+  target over ``ramp_s`` from the first fresh target (also after a reconnect, since the
   device may have rebooted, and after an e-stop clear). A hold inside a ramp
   pauses it: with fresh targets back, the rest of the ramp runs from the held
-  output over the time the ramp had left.
+  output over the time the ramp had left;
+- **no wrap jumps**: a channel whose command is an angle (``period`` > 0: command units
+  per turn) takes, of its raw command's representatives ``raw + k * period``, the one
+  nearest the previous fresh target (unclamped), then the clamp: an angle crossing
+  ±180° goes on past it, and a turn past a limit holds there. With no previous target
+  (start, after a loss, an e-stop, a reset) it takes the representative within
+  [min, max] nearest the output (:func:`unwrap`).
 
 :func:`check_wire` is the last guard right before encoding: it raises
 :class:`~mocapd.daemon.errors.SafetyError` on anything outside the limits.
@@ -86,11 +93,34 @@ def check_wire(values: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray
     return v
 
 
+def unwrap(raw, period, ref, lo=None, hi=None) -> np.ndarray:
+    """Per channel, the representative ``raw + k * period`` (k whole) nearest ``ref``; a channel
+    with ``period`` 0 keeps ``raw``. With ``lo``, ``hi``: the representative within [lo, hi]
+    nearest ``ref``, or, none being in range, the one nearest the range (ties: nearest ``ref``).
+    (C,) arrays; ``ref`` finite."""
+    raw = np.asarray(raw, dtype=np.float64)
+    period = np.broadcast_to(np.asarray(period, dtype=np.float64), raw.shape)
+    wraps = period > 0
+    p = np.where(wraps, period, 1.0)
+    r = np.where(wraps, raw + np.rint((np.asarray(ref, dtype=np.float64) - raw) / p) * p, raw)
+    if lo is None:
+        return r
+    down = r - np.ceil((r - hi) / p) * p  # the largest representative <= hi
+    up = r + np.ceil((lo - r) / p) * p  # the smallest >= lo
+    alt = np.where(r > hi, down, np.where(r < lo, up, r))
+
+    def off(x):  # how far outside [lo, hi]
+        return np.maximum(lo - x, 0.0) + np.maximum(x - hi, 0.0)
+
+    return np.where(wraps & (off(alt) < off(r)), alt, r)
+
+
 class SafetyLayer:
     """Per-channel limits, slew, loss/watchdog policy, e-stop and ramps.
 
-    neutral, lo, hi, max_speed: (C,) arrays in command units (and units/s).
-    Times are seconds on any monotonic clock, passed in by the caller, so the
+    neutral, lo, hi, max_speed: (C,) arrays in command units (and units/s). ``period``: (C,)
+    command units per turn of a channel whose command is an angle (its raw commands are
+    unwrapped: :func:`unwrap`), 0 for one that is not; default none wraps. Times are seconds on any monotonic clock, passed in by the caller, so the
     layer is deterministic under test.
     """
 
@@ -107,6 +137,7 @@ class SafetyLayer:
         ease_fraction: float = 0.25,
         max_dt: float = 0.1,
         latch: EstopLatch | None = None,
+        period=None,
     ) -> None:
         self.neutral = np.array(neutral, dtype=np.float64)
         self.lo = np.array(lo, dtype=np.float64)
@@ -122,6 +153,9 @@ class SafetyLayer:
             raise ValueError("need lo < hi and neutral within [lo, hi]")
         if (self.max_speed <= 0).any():
             raise ValueError("max_speed must be > 0")
+        self.period = np.zeros(n) if period is None else np.array(period, dtype=np.float64)
+        if self.period.shape != n or not np.isfinite(self.period).all() or (self.period < 0).any():
+            raise ValueError("period must be a (C,) array of finite values >= 0 (0: no wrap)")
         # bounds the schema also enforces; repeated here so code cannot pass worse ones
         self.hold_s = float(np.clip(hold_s, 0.0, 10.0))
         self.watchdog_s = float(np.clip(watchdog_s, 1e-3, 2.0))
@@ -153,6 +187,18 @@ class SafetyLayer:
         self._target_lost = True
         self._loss_start: float | None = None
         self._estop_gen = self.latch.generation
+        self._unwrap_ref: np.ndarray | None = None  # the last fresh target, unwrapped, unclamped
+
+    def resume_from(self, t: float, start_from) -> None:
+        """Leaving an e-stop: the output restarts where the actuators are (``start_from``, read
+        from the device; non-finite entries keep the last output), ramped to the target."""
+        src = np.asarray(start_from, dtype=np.float64)
+        if src.shape == self.output.shape:
+            self.output = np.clip(np.where(np.isfinite(src), src, self.output), self.lo, self.hi)
+        self._estop_gen = self.latch.generation
+        self._start_ramp(t)
+        self._loss_start = None
+        self._unwrap_ref = None
 
     def update(self, commands, tracking: str, t: float) -> bool:
         """Offer a fresh pose's raw commands (C,). Returns False if rejected (non-finite)."""
@@ -161,9 +207,20 @@ class SafetyLayer:
             self.rejected += 1
             return False
         self.accepted += 1
+        # an angle past +-180 deg goes on past it: the representative nearest the previous fresh
+        # target, then the clamp (a turn past a limit holds there; wrapped, it leapt to the other
+        # limit, and the slew swept the actuator across its range). No previous one (start, after
+        # a loss, an e-stop, a reset): the representative in [lo, hi] nearest the output
+        ref = self._unwrap_ref
+        if (ref is not None and not self._target_lost and t - self._t_target <= self.watchdog_s
+                and not self.latch.tripped and self.state != "estop"):  # fmt: skip
+            c = unwrap(c, self.period, ref)
+        else:
+            c = unwrap(c, self.period, self.output, self.lo, self.hi)
         self._target = np.clip(c, self.lo, self.hi)
         self._t_target = float(t)
         self._target_lost = tracking == "lost"
+        self._unwrap_ref = None if self._target_lost else c
         return True
 
     def step(self, t: float) -> np.ndarray | None:
@@ -177,6 +234,7 @@ class SafetyLayer:
 
         if self.latch.tripped:
             self.state = "estop"
+            self._unwrap_ref = None
             return None
         if self.state == "estop" or self.latch.generation != self._estop_gen:
             # cleared (possibly between two ticks): resume from the last command, ramped
@@ -217,6 +275,7 @@ class SafetyLayer:
             in_ramp = self._ramp_t0 is not None and t - self._ramp_t0 < self._ramp_len
             self.state = "ramp" if in_ramp else "tracking"
         else:
+            self._unwrap_ref = None  # a loss: the next target starts afresh from the output
             if self._loss_start is None:
                 self._loss_start = t
             if self.state == "ramp" and not self._ramp_waiting and self._ramp_left is None:
