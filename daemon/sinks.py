@@ -282,6 +282,7 @@ class HardwareSink(Sink):
         self._estop_tried = -1  # the latch generation an immediate safe-off connection was tried for
         self.last_command: np.ndarray | None = None
         self._fault_since: float | None = None  # first tick of a run of failing ticks
+        self.positions_read = 0  # channels whose position the last (re)connect or clear read back
         b = driver.budget()
         self.budget = b
         if not b.fits:
@@ -300,12 +301,14 @@ class HardwareSink(Sink):
             self.safety.latch = v
 
     def _connect(self, now: float) -> None:
+        start = self.last_command
         try:
             self.driver.open()
             if self.latch.tripped:  # never power actuators up under a latched e-stop
                 self.driver.safe_off()
             else:
                 self.driver.enable()
+                start = self._start_point(self.last_command)
         except (DeviceError, OSError) as e:
             self._error(e)
             self.driver.close()
@@ -335,10 +338,49 @@ class HardwareSink(Sink):
         self.connected, self._connected_at = True, now
         self.reconnects += 1
         self._off_applied = self.latch.tripped
-        # first connection: from neutral, ramped. After a fault: from the last command sent, which
-        # the device holds (or, power-cycled, goes back to at its first command), ramped, so the
-        # slew limit holds across the reconnect too (neutral was a jump of up to the full range)
-        self.safety.reset(now, start_from=self.last_command)
+        # from where the actuators are, read from the device where it reports positions
+        # (_start_point), ramped; else the first connection from neutral, a reconnect from the
+        # last command sent, which the device holds (or, power-cycled, goes back to at its first
+        # command), so the slew limit holds across the reconnect too (neutral was a jump of up
+        # to the full range)
+        self.safety.reset(now, start_from=start)
+
+    def _start_point(self, fallback: np.ndarray | None) -> np.ndarray | None:
+        """Where output resumes: the positions the driver reads back (after enable), each one
+        that is finite and a position the channel's wire can carry; the others (and a kind that
+        cannot report positions) ``fallback`` (the last command; None: neutral), with a warning.
+        A reading outside the channel's min..max is used, the safety layer starting at the limit."""
+        pos = self.driver.read_positions()
+        if pos is None:
+            return fallback
+        from mocapd.daemon.config import command_range
+
+        pos = np.asarray(pos, dtype=np.float64).reshape(-1)
+        base = self.retarget.neutral if fallback is None else np.asarray(fallback, dtype=np.float64)
+        if pos.shape != base.shape:
+            log.warning("output %s: %d positions read for %d channels: not used", self.name, pos.size, base.size)
+            return fallback
+        ok = np.isfinite(pos)
+        names = self.retarget.names
+        for k, c in enumerate(self.cfg.channels):
+            r = command_range(self.kind, c.unit, getattr(self.cfg, "counts_per_turn", 0))
+            if self.kind == "cubemars":
+                r = (-self.cfg.mit_ranges[0], self.cfg.mit_ranges[0], "")
+            if ok[k] and r is not None and not r[0] <= pos[k] <= r[1]:
+                ok[k] = False
+        self.positions_read = int(ok.sum())
+        if not ok.all():
+            bad = ", ".join(f"{names[k]} ({'no reading' if not np.isfinite(pos[k]) else f'{pos[k]:g}'})"
+                            for k in np.flatnonzero(~ok))
+            log.warning("output %s: no valid position from %s: starting from the %s there", self.name, bad,
+                        "neutral" if fallback is None else "last command")  # fmt: skip
+        out = np.where(ok, pos, base)
+        lo, hi = self.retarget.lo, self.retarget.hi
+        beyond = ok & ((out < lo) | (out > hi))
+        if beyond.any():
+            log.warning("output %s: %s read beyond min..max: the output starts at the limit", self.name,
+                        ", ".join(f"{names[k]} at {out[k]:g}" for k in np.flatnonzero(beyond)))  # fmt: skip
+        return out
 
     def _lost(self, e: Exception, now: float) -> None:
         self._error(e)
@@ -387,6 +429,19 @@ class HardwareSink(Sink):
         if not self.connected and (now >= self._next_retry or estop_now):
             self._estop_tried = self.latch.generation if self.latch.tripped else self._estop_tried
             self._connect(now)
+        if self.connected and self._off_applied and not self.latch.tripped:
+            # leaving the e-stop (safe-off sent): enable, and resume from where the actuators are
+            # now (torque off, idle or limp, they may have moved), read back where the device
+            # reports it, else from the last command
+            try:
+                self.driver.enable()
+                self._off_applied = False
+                start = self._start_point(self.last_command)
+            except DeviceError as e:
+                self._lost(e, now)
+                return
+            if start is not None:
+                self.safety.resume_from(now, start)
         out = self.safety.step(now)
         if not self.connected:
             return
@@ -401,9 +456,6 @@ class HardwareSink(Sink):
                 self.driver.poll_status(now)
                 return
             self.driver.poll_status(now)
-            if self._off_applied:
-                self.driver.enable()
-                self._off_applied = False
             self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi))
             self.last_command = out
             self.sent += 1
@@ -499,6 +551,7 @@ class HardwareSink(Sink):
         return {**super().stats(), **self.safety.stats(), "estop_reason": self.latch.reason,
                 "connected": self.connected,
                 "reconnects": max(0, self.reconnects - 1), "commands_sent": self.sent,
+                "positions_read": self.positions_read,
                 "bytes_sent": getattr(self.driver.link, "bytes_sent", 0),
                 "link_utilisation": round(self.budget.utilisation, 3)}
 

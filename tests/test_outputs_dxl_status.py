@@ -2,7 +2,9 @@
 
 A fake servo chain on a pseudo-terminal (the driver opens the tty like a U2D2's) parses the
 Protocol 2.0 packets it receives, keeps goal positions and torque per id, and answers Sync Read
-with one status packet per id in order, the way X-series servos do."""
+with one status packet per id in order, the way X-series servos do: Present Position (132, 4
+bytes) where the servo is (it reaches each goal at once), Hardware Error Status (70) its
+error bits."""
 
 import os
 import select
@@ -36,8 +38,10 @@ class FakeServoBus(threading.Thread):
         self.hw_error = dict.fromkeys(self.ids, 0)
         self.torque = dict.fromkeys(self.ids, 0)
         self.goals = {i: [] for i in self.ids}
+        self.present = dict.fromkeys(self.ids, 2048)  # counts: 180 degrees
         self.silent: set[int] = set()
-        self.sync_reads = 0
+        self.sync_reads = 0  # of the health register (Present Position reads: position_reads)
+        self.position_reads = 0
         self._halt = threading.Event()
         self.start()
 
@@ -67,6 +71,13 @@ class FakeServoBus(threading.Thread):
                     self.torque[i] = 0 if self.hw_error[i] else data[0]
                 elif addr == 116:
                     self.goals[i].append(int.from_bytes(data, "little", signed=True))
+                    if self.torque[i]:
+                        self.present[i] = self.goals[i][-1]
+        elif inst == dynamixel.SYNC_READ and int.from_bytes(p[:2], "little") == 132:
+            self.position_reads += 1
+            for i in p[4:]:
+                if i in self.present and i not in self.silent:
+                    os.write(self.master, dynamixel.status(i, 0, self.present[i].to_bytes(4, "little", signed=True)))
         elif inst == dynamixel.SYNC_READ:
             self.sync_reads += 1
             addr, n = int.from_bytes(p[:2], "little"), int.from_bytes(p[2:4], "little")
@@ -221,7 +232,7 @@ class WireSpeedServoBus(FakeServoBus):
         super().__init__(ids)
 
     def _handle(self, inst, p):
-        if inst != dynamixel.SYNC_READ:
+        if inst != dynamixel.SYNC_READ or int.from_bytes(p[:2], "little") == 132:  # (positions: as the base)
             return super()._handle(inst, p)
         self.sync_reads += 1
         n = int.from_bytes(p[2:4], "little")

@@ -647,7 +647,9 @@ def test_can_sinks_put_the_doc_vectors_on_the_bus(request):
         s = hw_sink("odrive", chans=[one_channel("odrive", 1, 1.0, "turns", -2, 2)], port=chan, interface="virtual")
         s._tick(0.0)
         s.driver.close()
-        m = [rx.recv(0.5) for _ in range(2)]
+        m = [rx.recv(0.5) for _ in range(3)]
+        assert (m[1].arbitration_id, m[1].is_remote_frame, m[1].dlc) == (0x029, True, 8)  # encoder estimates?
+        del m[1]
         assert (m[0].arbitration_id, bytes(m[0].data[:4])) == (0x027, bytes([8, 0, 0, 0]))  # closed loop
         assert (m[1].arbitration_id, bytes(m[1].data)) == (0x02C, bytes.fromhex("00 00 80 3F 00 00 00 00"))
         s = hw_sink("cubemars", chans=[one_channel("cubemars", 1, 1.0, "rad", -2, 2)], port=chan,
@@ -675,10 +677,10 @@ def test_spy_url_hexdumps_the_wire_of_a_tty(tmp_path):
         assert s.connected, s.last_error
         s.driver.close()
         got, end = b"", time.monotonic() + 2.0
-        while len(got) < 8 and time.monotonic() < end:  # Set Speed, then the target (a pty may split them)
+        while len(got) < 10 and time.monotonic() < end:  # Set Speed, Get Position, the target (a pty may split them)
             if select.select([master], [], [], 0.1)[0]:
                 got += os.read(master, 64)
-        assert got == bytes.fromhex("87 02 01 00 84 02 70 2E")  # the device end got it
+        assert got == bytes.fromhex("87 02 01 00 90 02 84 02 70 2E")  # the device end got it (nothing answered)
     finally:
         os.close(master)
         os.close(slave)

@@ -52,6 +52,29 @@ def pack_command(p: float, v: float, kp: float, kd: float, t: float, r: MitRange
     ])  # fmt: skip
 
 
+def unpack_reply(data: bytes, r: MitRanges = AK70_10) -> tuple[int, float, float, float] | None:
+    """(motor id, position rad, velocity rad/s, torque N m) of a motor's MIT reply (``id p[15:8]
+    p[7:0] v[11:4] v[3:0]|t[11:8] t[7:0]``, then temperature and error on newer firmware), or
+    None when the frame is shorter or is a mode command (``FF``... ``FC``/``FD``/``FE``)."""
+    if len(data) < 6 or data[:7] == b"\xff" * 7:
+        return None
+    p = (data[1] << 8) | data[2]
+    v = (data[3] << 4) | (data[4] >> 4)
+    t = ((data[4] & 0xF) << 8) | data[5]
+    return (data[0], uint_to_float(p, -r.p_max, r.p_max, 16), uint_to_float(v, -r.v_max, r.v_max, 12),
+            uint_to_float(t, -r.t_max, r.t_max, 12))
+
+
+def pack_reply(motor_id: int, p: float, v: float, t: float, r: MitRanges = AK70_10) -> bytes:
+    """A motor's MIT reply as the firmware sends it, 8 bytes with temperature 25 °C and no error
+    (for fakes and bus tools)."""
+    pi = float_to_uint(p, -r.p_max, r.p_max, 16)
+    vi = float_to_uint(v, -r.v_max, r.v_max, 12)
+    ti = float_to_uint(t, -r.t_max, r.t_max, 12)
+    return bytes([motor_id & 0xFF, pi >> 8, pi & 0xFF, vi >> 4, ((vi & 0xF) << 4) | (ti >> 8), ti & 0xFF,
+                  25 + 40, 0])
+
+
 def unpack_command(data: bytes, r: MitRanges = AK70_10) -> tuple[float, float, float, float, float]:
     """Inverse of :func:`pack_command` (quantised values), for tests and tools."""
     pi = (data[0] << 8) | data[1]

@@ -50,6 +50,8 @@ class SerialLink:
         self.url, self.baudrate, self.write_timeout = url, int(baudrate), write_timeout
         self.serial = None
         self.bytes_sent = 0
+        # pyserial's loop:// hands every byte written back: a wire with no device on it to answer
+        self.loopback = url.startswith("loop://")
 
     def open(self) -> None:
         import serial
@@ -94,6 +96,21 @@ class SerialLink:
         except Exception as e:
             raise DeviceIOError(f"serial port {self.url}: read failed: {e!r}") from e
 
+    def query(self, request: bytes, timeout: float, done) -> bytes:
+        """Send ``request`` and collect the reply: what arrives until ``done(reply)`` says it is
+        complete or ``timeout`` seconds pass (bytes that came before the request are dropped
+        first: stale). On ``loop://`` nothing is sent and b"" comes back: no device answers
+        there, and the echo of the request would be read as its reply."""
+        if self.loopback:
+            return b""
+        self.read_available()
+        self.write(request)
+        buf, deadline = b"", time.monotonic() + timeout
+        while not done(buf) and time.monotonic() < deadline:
+            buf += self.read_available()
+            time.sleep(0.0002)
+        return buf
+
     def close(self) -> None:
         s, self.serial = self.serial, None
         if s is not None:
@@ -124,14 +141,19 @@ class CanLink:
     def is_open(self) -> bool:
         return self.bus is not None
 
-    def write(self, arbitration_id: int, data: bytes, extended: bool = False) -> None:
+    def write(self, arbitration_id: int, data: bytes, extended: bool = False, remote_dlc: int | None = None) -> None:
+        """Send a data frame, or with ``remote_dlc`` a remote (RTR) frame asking for that many bytes."""
         import can
 
         if self.bus is None:
             raise DeviceIOError(f"CAN {self.channel} is not open")
+        if remote_dlc is not None:
+            msg = can.Message(arbitration_id=arbitration_id, is_extended_id=extended, is_remote_frame=True,
+                              dlc=remote_dlc)
+        else:
+            msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended)
         try:
-            self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended),
-                          timeout=0.05)
+            self.bus.send(msg, timeout=0.05)
         except (can.CanError, OSError, ValueError) as e:
             raise DeviceIOError(f"CAN {self.channel}: send failed: {e}") from e
         self.frames_sent += 1
@@ -149,6 +171,16 @@ class CanLink:
                 out.append(m)
         except (can.CanError, OSError, ValueError) as e:
             raise DeviceIOError(f"CAN {self.channel}: receive failed: {e}") from e
+        return out
+
+    def receive_until(self, timeout: float, done) -> list:
+        """The frames that arrive until ``done(frames)`` says enough or ``timeout`` seconds pass."""
+        out, deadline = [], time.monotonic() + timeout
+        while not done(out) and time.monotonic() < deadline:
+            got = self.receive()
+            out += got
+            if not got:
+                time.sleep(0.0005)
         return out
 
     def close(self) -> None:
@@ -250,6 +282,13 @@ class Driver:
     def send(self, commands: np.ndarray) -> None:
         self.link.write(self.encode(commands))
 
+    def read_positions(self) -> np.ndarray | None:
+        """Where the actuators are, in command units (C,), read from the device after
+        :meth:`enable`: NaN for a channel that gave no reading it can vouch for (no reply, a
+        partial or corrupt one, "no position"); None for a kind that cannot report positions.
+        The sink validates the values and resumes from them (else from its last command)."""
+        return None
+
     def poll_status(self, now: float) -> None:
         """Read what the device reported since the last tick; raise DeviceIOError on a fault
         (the sink then reports it and reconnects). ``now``: the sink's clock, seconds."""
@@ -295,6 +334,22 @@ class MaestroDriver(Driver):
                 cmd = bytes([maestro.POLOLU_START, self.cfg.device_number & 0x7F, cmd[0] & 0x7F]) + cmd[1:]
             self.link.write(cmd)
 
+    def read_positions(self):
+        """Get Position per channel: the pulse the Maestro puts out now (its Set Speed slew
+        included), two bytes each, in quarter-us. 0 is no pulses (the factory start-up, or after
+        the safe-off): no position. A reply short of two bytes a channel is not used at all
+        (which bytes belong to which channel is then unknown)."""
+        proto = self.cfg.protocol or "compact"
+        ask = b"".join(maestro.get_position(int(c), proto, self.cfg.device_number) for c in self.index)
+        n = 2 * len(self.index)
+        wait = 1.5 * (len(ask) + n) * 10 / self.baudrate + REPLY_LATENCY_S
+        reply = self.link.query(ask, wait, lambda b: len(b) >= n)
+        out = np.full(len(self.index), np.nan)
+        if len(reply) == n:
+            q = np.frombuffer(reply, dtype="<u2").astype(np.float64)
+            out = np.where(q > 0, q / 4.0, np.nan)
+        return out
+
     def safe_off(self):
         zeros = np.zeros(len(self.channels), dtype=np.int64)
         self.link.write(maestro.encode_targets(self.cfg.protocol or "compact", self.index, zeros,
@@ -315,9 +370,15 @@ class Ssc32Driver(Driver):
         self.link.write(ssc32.servos_off(self.index))
 
 
+# what a USB serial adapter or a CAN interface adds to a device's reply time
+REPLY_LATENCY_S = 0.02
+# how long a CAN device has to answer a position read at (re)connect
+CAN_REPLY_WAIT_S = 0.05
+
 # Dynamixel X series factory Return Delay Time (register 9 = 250, 2 us units): a servo answers
 # this long after the instruction packet ends
 RETURN_DELAY_S = 500e-6
+PRESENT_POSITION_ADDRESS = 132  # X series, 4 bytes, signed counts
 
 
 class DynamixelDriver(Driver):
@@ -358,9 +419,37 @@ class DynamixelDriver(Driver):
         super().open()
         self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
 
-    def status_wait_s(self, n: int) -> float:
-        """How long a Sync Read of one byte from ``n`` servos may take to answer: the
-        instruction (14 + n bytes) on the wire, then each reply (a 12-byte status packet, 10
+    def read_positions(self):
+        """Sync Read of Present Position (X series 132, 4 bytes, signed counts). A servo that
+        does not answer, answers with a status error, a bad CRC or the wrong length: NaN."""
+        got = self._sync_read(PRESENT_POSITION_ADDRESS, 4)
+        per_unit = {"deg": 360.0, "rad": 2 * math.pi, "turns": 1.0}
+        out = np.full(len(self.index), np.nan)
+        for k, (i, c) in enumerate(zip(self.index.tolist(), self.channels, strict=True)):
+            err, data = got.get(i, (None, b""))
+            if err is not None and not err & 0x7F and len(data) == 4:
+                out[k] = int.from_bytes(data, "little", signed=True) / self.cfg.counts_per_turn * per_unit[c.unit]
+        return out
+
+    def _sync_read(self, address: int, length: int) -> dict[int, tuple[int, bytes]]:
+        """Sync Read of ``length`` bytes at ``address`` from every servo: {id: (error, data)} of
+        the status packets that came within :meth:`status_wait_s` (late replies to an earlier
+        read dropped first)."""
+        ids = self.index.tolist()
+        got: dict[int, tuple[int, bytes]] = {}
+
+        def done(buf):
+            pkts, _ = dynamixel.split_packets(buf)
+            got.update({i: (p[0], p[1:]) for i, inst, p in pkts if inst == dynamixel.STATUS and i in self._misses
+                        and p})
+            return len(got) >= len(ids)
+
+        self.link.query(dynamixel.sync_read(address, length, ids), self.status_wait_s(len(ids), length), done)
+        return got
+
+    def status_wait_s(self, n: int, length: int = 1) -> float:
+        """How long a Sync Read of ``length`` bytes (default 1) from ``n`` servos may take to answer: the
+        instruction (14 + n bytes) on the wire, then each reply (an 11 + length-byte status packet, 10
         bits a byte) after the factory Return Delay Time of 500 us, with half of that again
         and 5 ms for the USB adapter's latency; at
         least ``status_timeout_ms``. Sending before the replies are in would talk into them on
@@ -368,7 +457,7 @@ class DynamixelDriver(Driver):
         6 x (2.08 + 0.5) = 15.5 ms, 19.0 ms on the wire; 1.5 x 19.0 + 5 = 33.5 ms waited at
         most). The wait ends with the last reply, so only a silent servo costs all of it."""
         ask = (14 + n) * 10 / self.baudrate  # the Sync Read itself is on the wire first
-        wire = ask + n * (12 * 10 / self.baudrate + RETURN_DELAY_S)
+        wire = ask + n * ((11 + length) * 10 / self.baudrate + RETURN_DELAY_S)
         return max(self.cfg.status_timeout_ms / 1000.0, 1.5 * wire + 5e-3)
 
     def fault_detect_s(self) -> float:
@@ -387,18 +476,8 @@ class DynamixelDriver(Driver):
             return
         self._next_status = now + period
         ids = self.index.tolist()
-        self.link.read_available()  # whatever came late after the last read is stale: not this read's answer
-        self.link.write(dynamixel.sync_read(self.cfg.hardware_error_address, 1, ids))
-        got: dict[int, tuple[int, bytes]] = {}
-        buf, deadline = b"", time.monotonic() + self.status_wait_s(len(ids))
-        while len(got) < len(ids):
-            buf += self.link.read_available()
-            pkts, buf = dynamixel.split_packets(buf)
-            got.update({i: (p[0], p[1:]) for i, inst, p in pkts if inst == dynamixel.STATUS and i in self._misses
-                        and p})
-            if len(got) >= len(ids) or time.monotonic() > deadline:
-                break
-            time.sleep(0.0002)
+        # (whatever came late after the last read is stale: dropped, not this read's answer)
+        got = self._sync_read(self.cfg.hardware_error_address, 1)
         for i in ids:
             if i not in got:
                 self._misses[i] += 1
@@ -456,6 +535,7 @@ class OdriveDriver(_CanDriver):
         self._seen: dict[int, float] = {}
         self._since: float | None = None  # sink time of the first poll after open / enable
         self._enabled = False
+        self._held: list = []
         self.nodes = tuple(sorted({int(i) for i in self.index}))  # fixed for the driver's life
 
     def frames(self, commands):
@@ -473,6 +553,7 @@ class OdriveDriver(_CanDriver):
         self.heartbeats.clear()
         self._seen.clear()
         self._since = None
+        self._held = []  # frames read with the encoder estimates, for poll_status
 
     def enable(self):
         self._state(odrive.AXIS_STATE_CLOSED_LOOP)
@@ -485,12 +566,34 @@ class OdriveDriver(_CanDriver):
     def fault_detect_s(self) -> float:
         return max(self.timeout, 0.0)  # a missing heartbeat, or not in closed loop, after this
 
+    def read_positions(self):
+        """Get_Encoder_Estimates per node, asked for by a remote frame (RTR); the cyclic ones
+        count too. A node silent within the wait, or NaN: NaN. The other frames that come
+        meanwhile (heartbeats) are kept for the next :meth:`poll_status`."""
+        for n in self.nodes:
+            self.link.write(odrive.arbitration_id(n, odrive.GET_ENCODER_ESTIMATES), b"", remote_dlc=8)
+        pos: dict[int, float] = {}
+
+        def done(frames):
+            for m in frames[len(self._held):]:
+                self._held.append(m)
+                e = None if m.is_extended_id or m.is_remote_frame else odrive.parse_encoder_estimates(
+                    m.arbitration_id, bytes(m.data))
+                if e is not None and e[0] in self.nodes:
+                    pos[e[0]] = e[1]
+            return len(pos) >= len(self.nodes)
+
+        self._held = []
+        self.link.receive_until(CAN_REPLY_WAIT_S, done)
+        return np.array([pos.get(int(i), np.nan) for i in self.index], dtype=np.float64)
+
     def poll_status(self, now):
         if self.timeout <= 0:
             return
         if self._since is None:
             self._since = now
-        for m in self.link.receive():
+        held, self._held = self._held, []
+        for m in held + self.link.receive():
             hb = odrive.parse_heartbeat(m.arbitration_id, bytes(m.data)) if not m.is_extended_id else None
             if hb is not None and hb.node_id in self.nodes:
                 self.heartbeats[hb.node_id] = hb
@@ -542,6 +645,24 @@ class CubemarsDriver(_CanDriver):
     def enable(self):
         for i in self.index:
             self.link.write(int(i), cubemars.ENTER_MOTOR_MODE)
+
+    def read_positions(self):
+        """The motors answer the enter-motor-mode command (sent by :meth:`enable`) with their
+        state: each one's position from its reply (matched by the id in its first byte). A motor
+        silent within the wait, or a reply short of 6 bytes: NaN."""
+        pos: dict[int, float] = {}
+        ids = {int(i) for i in self.index}
+
+        def done(frames):
+            for m in frames:
+                r = None if m.is_extended_id or m.is_remote_frame else cubemars.unpack_reply(bytes(m.data),
+                                                                                              self.ranges)
+                if r is not None and r[0] in ids:
+                    pos[r[0]] = r[1]
+            return len(pos) >= len(ids)
+
+        self.link.receive_until(CAN_REPLY_WAIT_S, done)
+        return np.array([pos.get(int(i), np.nan) for i in self.index], dtype=np.float64)
 
     def safe_off(self):
         for i in self.index:

@@ -14,6 +14,7 @@ import numpy as np
 SET_TARGET = 0x84
 SET_SPEED = 0x87
 SET_MULTIPLE_TARGETS = 0x9F  # Mini Maestro 12/18/24 only
+GET_POSITION = 0x90  # reply: position low 8 bits, high 8 bits (quarter-us; 0 = no pulses)
 POLOLU_START = 0xAA
 MAX_QUARTER_US = 0x3FFF  # 14 bits
 MIN_QUARTER_US = 256  # 64 us: the smallest pulse a channel's Min setting takes; a position target is never 0
@@ -50,6 +51,14 @@ def set_target_pololu(device: int, channel: int, quarter_us: int) -> bytes:
 def set_speed(channel: int, speed: int) -> bytes:
     lo, hi = _lohi(speed)
     return bytes([SET_SPEED, _chan(channel), lo, hi])
+
+
+def get_position(channel: int, protocol: str = "compact", device: int = 12) -> bytes:
+    """Get Position of one channel (compact ``90 ch``; Pololu ``AA dev 10 ch``; mini_multi is a
+    compact-protocol form)."""
+    if protocol == "pololu":
+        return bytes([POLOLU_START, device & 0x7F, GET_POSITION & 0x7F, _chan(channel)])
+    return bytes([GET_POSITION, _chan(channel)])
 
 
 def set_multiple_targets(first_channel: int, quarter_us: Sequence[int]) -> bytes:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 SET_AXIS_STATE = 0x007
 HEARTBEAT = 0x001
 SET_INPUT_POS = 0x00C
+GET_ENCODER_ESTIMATES = 0x009  # float32 Pos_Estimate (turns), float32 Vel_Estimate (turns/s); cyclic or on RTR
 AXIS_STATE_IDLE = 1
 AXIS_STATE_CLOSED_LOOP = 8
 AXIS_STATES = {0: "undefined", 1: "idle", 2: "startup sequence", 3: "full calibration", 4: "motor calibration",
@@ -56,6 +57,21 @@ def heartbeat(node_id: int, axis_error: int, axis_state: int, procedure_result: 
     """(id, data) of a heartbeat as an ODrive sends it (for fakes and bus tools)."""
     return arbitration_id(node_id, HEARTBEAT), struct.pack("<IBBBx", axis_error, axis_state, procedure_result,
                                                            int(trajectory_done))
+
+
+def parse_encoder_estimates(arbitration_id: int, data: bytes) -> tuple[int, float, float] | None:
+    """(node, Pos_Estimate turns, Vel_Estimate turns/s) of a Get_Encoder_Estimates frame, or None
+    when the frame is something else or short of its 8 bytes."""
+    node, cmd = split_id(arbitration_id)
+    if cmd != GET_ENCODER_ESTIMATES or len(data) < 8:
+        return None
+    pos, vel = struct.unpack_from("<ff", data)
+    return node, pos, vel
+
+
+def encoder_estimates(node_id: int, pos_turns: float, vel: float = 0.0) -> tuple[int, bytes]:
+    """(id, data) of Get_Encoder_Estimates as an ODrive sends it (for fakes and bus tools)."""
+    return arbitration_id(node_id, GET_ENCODER_ESTIMATES), struct.pack("<ff", pos_turns, vel)
 
 
 def arbitration_id(node_id: int, cmd_id: int) -> int:

@@ -17,7 +17,8 @@ bounds the schema enforces). What it guarantees, per channel and per tick:
 - **emergency stop**: an :class:`EstopLatch` (lock-free, safe to trip from a
   signal handler) latches until cleared; while tripped ``step`` returns None
   and the sink puts the hardware in its safe-off state (torque off, idle, no
-  pulses). After a clear, output resumes from the last command sent, ramped;
+  pulses). After a clear, output resumes from where the sink reads the actuators to be
+  (:meth:`SafetyLayer.resume_from`), else from the last command sent, ramped;
 - **start-up ramp**: output starts at neutral (or where the sink read the actuators to
   be: :meth:`SafetyLayer.reset`, :meth:`SafetyLayer.resume_from`) and blends to the
   target over ``ramp_s`` from the first fresh target (also after a reconnect, since the

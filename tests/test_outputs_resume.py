@@ -1,0 +1,322 @@
+"""Resume from where the actuators are: at each (re)connect and e-stop clear a sink reads the
+positions back from devices that report them (Dynamixel Present Position, Maestro Get
+Position, ODrive encoder estimates, CubeMars MIT replies) and eases from there; a missing,
+partial or impossible reading falls back to the last command (neutral at the first connect),
+with a warning. Fake devices answer the reads as the vendors document."""
+
+import logging
+import os
+import select
+import struct
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from mocapd.daemon.config import OutputConfig
+from mocapd.daemon.sinks import HardwareSink
+from mocapd.drivers.outputs import cubemars, odrive
+from mocapd.drivers.outputs.hardware import make_driver
+from mocapd.drivers.outputs.retarget import Retargeter
+
+sys.path.insert(0, str(Path(__file__).parent))
+from outputs_common import channels, make_pose  # noqa: E402
+
+needs_pty = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs a pseudo-terminal")
+BENT = make_pose(np.full((24, 3), 0.3))
+
+
+@pytest.fixture(autouse=True)
+def _patient_reads(monkeypatch):
+    """The fakes answer from threads on a shared 2-core machine: a read waits up to 0.3 s (it
+    ends with the last reply, so only a silent device costs all of it)."""
+    from mocapd.drivers.outputs import hardware
+
+    monkeypatch.setattr(hardware, "CAN_REPLY_WAIT_S", 0.3)
+    monkeypatch.setattr(hardware, "REPLY_LATENCY_S", 0.3)
+
+
+def sink_for(cfg):
+    return HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+
+
+def wait_for(cond, timeout=2.0):
+    end = time.monotonic() + timeout
+    while not cond() and time.monotonic() < end:
+        time.sleep(0.005)
+    return cond()
+
+
+# ----------------------------------------------------------------- Dynamixel
+@pytest.fixture
+def dxl():
+    from test_outputs_dxl_status import FakeServoBus
+
+    b = FakeServoBus([1, 2, 3])
+    yield b
+    b.close()
+
+
+def dxl_sink(bus, **kw):
+    cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=1_000_000, channels=channels("dynamixel", 3),
+                       ramp_s=0.5, status_period_s=0, status_timeout_ms=200.0, **kw)
+    return sink_for(cfg)
+
+
+def deg(counts):
+    return counts * 360.0 / 4096
+
+
+@needs_pty
+def test_a_dynamixel_starts_from_its_present_position_not_neutral(dxl):
+    """Servo 1 sits at 100 deg (1138 counts), 2 at 250 deg: the first goals are those (they were
+    neutral, 180 deg: a jump at the servo's Profile Velocity from where it was left)."""
+    dxl.present.update({1: 1138, 2: 2844})
+    s = dxl_sink(dxl)
+    try:
+        s.submit(BENT)
+        s._tick(0.0)
+        assert wait_for(lambda: all(dxl.goals[i] for i in (1, 2, 3)))
+        assert dxl.position_reads == 1
+        assert [dxl.goals[i][0] for i in (1, 2, 3)] == [1138, 2844, 2048]
+        assert s.stats()["positions_read"] == 3
+    finally:
+        s._shutdown(0.05)
+
+
+@needs_pty
+def test_after_an_estop_clear_a_dynamixel_resumes_from_where_it_sagged(dxl):
+    """Torque off under the e-stop, servo 2 is pushed from its goal to 200 deg (2276 counts):
+    after the clear its first goal is 200 deg, easing from there (it went from the last goal,
+    a jump back at the Profile Velocity's pace when the torque came on)."""
+    s = dxl_sink(dxl)
+    try:
+        t = 0.0
+        for _ in range(100):
+            s.submit(BENT)
+            s._tick(t)
+            t += 0.01
+        s.latch.trip("test")
+        s._tick(t)
+        assert wait_for(lambda: set(dxl.torque.values()) == {0})
+        dxl.present[2] = 2276
+        s.latch.clear()
+        n = len(dxl.goals[2])
+        s.submit(BENT)
+        s._tick(t + 0.01)
+        assert wait_for(lambda: len(dxl.goals[2]) > n)
+        assert dxl.goals[2][n] == 2276
+        assert dxl.position_reads == 2
+    finally:
+        s._shutdown(0.05)
+
+
+@needs_pty
+def test_a_silent_or_impossible_dynamixel_reading_falls_back_with_a_warning(dxl, caplog):
+    """Servo 3 silent, servo 1 reports -396 counts (outside the one turn of position mode): both
+    start from neutral (first connect), servo 2 from its reading; the log names them."""
+    dxl.silent.add(3)
+    dxl.present.update({1: -396, 2: 2500})
+    s = dxl_sink(dxl)
+    try:
+        with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+            s._tick(0.0)
+        assert wait_for(lambda: all(dxl.goals[i] for i in (1, 2)))
+        assert [dxl.goals[i][0] for i in (1, 2)] == [2048, 2500]
+        msg = " ".join(r.getMessage() for r in caplog.records)
+        assert "no valid position from ch0 (-34.8047), ch2 (no reading): starting from the neutral" in msg
+        assert s.stats()["positions_read"] == 1
+    finally:
+        s._shutdown(0.05)
+
+
+# -------------------------------------------------------------------- Maestro
+class FakeMaestro(threading.Thread):
+    """A Maestro on a pseudo-terminal (compact protocol): Set Target (84), Set Speed (87), and
+    Get Position (90 ch) answered with the channel's position, low byte first, in quarter-us
+    (0: no pulses). ``reply`` can replace the answer's bytes (a partial or garbled reply)."""
+
+    def __init__(self, positions_us):
+        super().__init__(daemon=True)
+        self.master, self._slave = os.openpty()
+        self.port = os.ttyname(self._slave)
+        self.q = {ch: int(us * 4) for ch, us in positions_us.items()}
+        self.targets: list[tuple[int, float]] = []
+        self.reply = None
+        self._halt = threading.Event()
+        self.start()
+
+    def run(self):
+        buf = b""
+        while not self._halt.is_set():
+            if not select.select([self.master], [], [], 0.02)[0]:
+                continue
+            try:
+                buf += os.read(self.master, 4096)
+            except OSError:
+                return
+            while buf:
+                n = {0x84: 4, 0x87: 4, 0x90: 2}.get(buf[0])
+                if n is None:
+                    buf = buf[1:]
+                    continue
+                if len(buf) < n:
+                    break
+                cmd, buf = buf[:n], buf[n:]
+                if cmd[0] == 0x84:
+                    self.q[cmd[1]] = cmd[2] | cmd[3] << 7
+                    self.targets.append((cmd[1], self.q[cmd[1]] / 4.0))
+                elif cmd[0] == 0x90:
+                    out = struct.pack("<H", self.q.get(cmd[1], 0))
+                    os.write(self.master, out if self.reply is None else self.reply(cmd[1], out))
+
+    def close(self):
+        self._halt.set()
+        self.join(1)
+        os.close(self.master)
+        os.close(self._slave)
+
+
+def maestro_sink(port):
+    cfg = OutputConfig(kind="maestro", port=port, channels=channels("maestro", 2), ramp_s=0.5, rate_hz=50)
+    return sink_for(cfg)
+
+
+def first_targets(fake, n=2):
+    assert wait_for(lambda: len(fake.targets) >= n)
+    return dict(fake.targets[:n])
+
+
+@needs_pty
+def test_a_maestro_starts_from_the_pulse_it_puts_out():
+    """A Maestro that went to its start-up positions (1200 and 1800 us): the first targets are
+    those, not neutral (1500 us) at once."""
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    s = maestro_sink(m.port)
+    try:
+        s.submit(BENT)
+        s._tick(0.0)
+        assert first_targets(m) == {1: 1200.0, 2: 1800.0}
+    finally:
+        s.driver.close()
+        m.close()
+
+
+@needs_pty
+@pytest.mark.parametrize("reply", [lambda ch, out: b"\x00\x00",  # pulses off: no position
+                                   lambda ch, out: out[:1]],  # one byte of two: partial
+                         ids=["pulses-off", "partial"])
+def test_a_maestro_without_a_position_starts_from_neutral(reply):
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    m.reply = reply
+    s = maestro_sink(m.port)
+    try:
+        s._tick(0.0)
+        assert first_targets(m) == {1: 1500.0, 2: 1500.0}
+        assert s.stats()["positions_read"] == 0
+    finally:
+        s.driver.close()
+        m.close()
+
+
+# ------------------------------------------------------------------------ CAN
+class FakeCanMotors(threading.Thread):
+    """ODrive nodes answering a Get_Encoder_Estimates remote frame with their Pos_Estimate, or
+    CubeMars motors answering enter-motor-mode with their MIT state, on a virtual bus; each
+    records the position commands it gets."""
+
+    def __init__(self, channel, kind, positions):
+        super().__init__(daemon=True)
+        self.bus = can.Bus(channel, interface="virtual")
+        self.kind, self.pos = kind, dict(positions)
+        self.commands: list[tuple[int, float]] = []
+        self._halt = threading.Event()
+        self.start()
+
+    def run(self):
+        while not self._halt.is_set():
+            m = self.bus.recv(0.01)
+            if m is None:
+                continue
+            if self.kind == "odrive":
+                node, cmd = odrive.split_id(m.arbitration_id)
+                if node not in self.pos:
+                    continue
+                if cmd == odrive.GET_ENCODER_ESTIMATES and m.is_remote_frame:
+                    fid, data = odrive.encoder_estimates(node, self.pos[node])
+                    self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+                elif cmd == odrive.SET_INPUT_POS:
+                    self.commands.append((node, struct.unpack_from("<f", bytes(m.data))[0]))
+            elif m.arbitration_id in self.pos:
+                if bytes(m.data) == cubemars.ENTER_MOTOR_MODE:
+                    data = cubemars.pack_reply(m.arbitration_id, self.pos[m.arbitration_id], 0.0, 0.0)
+                    self.bus.send(can.Message(arbitration_id=0, data=data, is_extended_id=False))
+                elif bytes(m.data)[:7] != b"\xff" * 7:
+                    self.commands.append((m.arbitration_id, cubemars.unpack_command(bytes(m.data))[0]))
+
+    def close(self):
+        self._halt.set()
+        self.join(1)
+        self.bus.shutdown()
+
+
+def can_sink(kind, channel, **kw):
+    cfg = OutputConfig(kind=kind, port=channel, interface="virtual", channels=channels(kind, 2), ramp_s=0.5, **kw)
+    return sink_for(cfg)
+
+
+def test_an_odrive_starts_from_its_encoder_estimate(request):
+    chan = f"resume-{request.node.name}"
+    fake = FakeCanMotors(chan, "odrive", {1: 0.2, 2: float("nan")})  # node 2's estimate NaN: not used
+    s = can_sink("odrive", chan, heartbeat_timeout_s=0)
+    try:
+        s.submit(BENT)
+        s._tick(0.0)
+        assert wait_for(lambda: {n for n, _ in fake.commands} == {1, 2})
+        first = dict(fake.commands[:2])
+        assert first[1] == pytest.approx(0.2, abs=1e-6) and first[2] == pytest.approx(0.0)
+        assert s.stats()["positions_read"] == 1
+    finally:
+        s.driver.close()
+        fake.close()
+
+
+def test_a_cubemars_starts_from_the_position_in_its_reply(request):
+    chan = f"resume-{request.node.name}"
+    fake = FakeCanMotors(chan, "cubemars", {1: -1.0, 2: 1.2})
+    s = can_sink("cubemars", chan)
+    try:
+        s.submit(BENT)
+        s._tick(0.0)
+        assert wait_for(lambda: {n for n, _ in fake.commands} == {1, 2})
+        first = dict(fake.commands[:2])
+        assert first[1] == pytest.approx(-1.0, abs=1e-3) and first[2] == pytest.approx(1.2, abs=1e-3)
+    finally:
+        s.driver.close()
+        fake.close()
+
+
+def test_an_odrive_that_does_not_answer_resumes_from_the_last_command_after_a_reconnect(request):
+    """No device answering the read (nothing on the bus): the reconnect resumes from the last
+    command sent, as before."""
+    chan = f"resume-{request.node.name}"
+    s = can_sink("odrive", chan, heartbeat_timeout_s=0)
+    try:
+        t = 0.0
+        for _ in range(100):
+            s.submit(BENT)
+            s._tick(t)
+            t += 0.01
+        before = s.last_command.copy()
+        from mocapd.daemon.errors import DeviceIOError
+
+        s._lost(DeviceIOError("gone"), t)
+        t += 0.2
+        s._tick(t)
+        assert s.connected and np.allclose(s.safety.output, before, atol=0.5 * 0.025)
+    finally:
+        s.driver.close()
