@@ -590,6 +590,37 @@ def test_amass_trans_of_a_camera_frame_pose_with_the_pelvis_off_the_origin(body,
     np.testing.assert_allclose(got, J @ np.diag([1.0, -1.0, -1.0]), atol=1e-9)
 
 
+def test_websocket_client_that_sends_messages_keeps_getting_poses():
+    """Clients may send (a web page's "subscribe" or keep-alive text, junk, a binary frame): the
+    sink reads and drops them. It never read them, so after websockets' max_queue of them the
+    library stopped reading the connection, the client's pongs with it, and that client got
+    IN_FLIGHT more poses and then none for the rest of its connection."""
+    from websockets.sync.client import connect
+
+    s = ws_sink(queue=64)
+    got: list[int] = []
+    stop = threading.Event()
+    try:
+        with connect(f"ws://127.0.0.1:{s.port}/") as ws:
+            assert json.loads(ws.recv(timeout=2))["type"] == "hello"
+            for k in range(20):
+                ws.send(f"junk {k}")
+            ws.send(b"\x00\xff not json")
+            th = _read_seqs(ws, got, stop)
+            aa = np.zeros((24, 3))
+            for i in range(60):
+                s.submit(make_pose(aa, seq=i))
+                time.sleep(0.01)
+            assert wait_for(lambda: got and got[-1] == 59, 5.0), got[-3:]
+            assert len(got) > 30, len(got)  # not a window's worth and then silence
+            stop.set()
+            th.join(2)
+            assert s.stats()["clients"] == 1 and s.stats()["client_messages"] == 21
+    finally:
+        stop.set()
+        s.stop(1.0)
+
+
 def test_websocket_stops_promptly_with_clients_connected():
     from websockets.sync.client import connect
 

@@ -19,6 +19,8 @@ SO_SNDBUF plus ``write_limit``, let a client that stalled for 30 s read all
 439 stale poses: deflate made each ~0.7 KB, Linux doubles SO_SNDBUF, and the
 client's receive buffer was never bounded.)
 
+What clients send is read and dropped (counted in ``stats()["client_messages"]``).
+
 Messages (text frames, JSON; schema ``mocapd.pose/1``; documented in
 docs/architecture.md):
 
@@ -118,6 +120,7 @@ class WebSocketSink(EventSink):
         self.rejected = 0
         self.client_skips = 0
         self.connections = 0
+        self.client_messages = 0  # messages clients sent (read and dropped)
 
     # ------------------------------------------------------------ server
     def _authorised(self, request) -> bool:
@@ -158,6 +161,7 @@ class WebSocketSink(EventSink):
         self._clients.add(c)
         self.connections += 1
         unacked: deque = deque()  # pong futures of the pings sent after this client's poses
+        reader = asyncio.create_task(self._discard_incoming(ws))
         try:
             await ws.send(hello_message())
             while not self._closing:
@@ -183,7 +187,18 @@ class WebSocketSink(EventSink):
         except Exception as e:  # ConnectionClosed and friends: this client is gone, the others go on
             log.debug("websocket client left: %s", e)
         finally:
+            reader.cancel()
             self._clients.discard(c)
+
+    async def _discard_incoming(self, ws) -> None:
+        """Read and drop what a client sends: unread, its messages filled websockets' queue
+        (``max_queue``), the library stopped reading the connection, its pongs with it, and the
+        client got no pose after its ``IN_FLIGHT`` window."""
+        try:
+            async for _msg in ws:
+                self.client_messages += 1
+        except Exception as e:  # the connection's end; the handler sees it too
+            log.debug("websocket client's messages end: %s", e)
 
     def _publish(self, msg: str) -> None:  # runs in the server's loop
         for c in self._clients:
@@ -256,4 +271,5 @@ class WebSocketSink(EventSink):
         per_client = [{"sent": c.sent, "skipped": c.skipped} for c in list(self._clients)]
         return {**super().stats(), "clients": len(per_client), "per_client": per_client,
                 "connections": self.connections,
-                "client_skips": self.client_skips, "rejected": self.rejected, "port": self.port}
+                "client_skips": self.client_skips, "client_messages": self.client_messages,
+                "rejected": self.rejected, "port": self.port}
