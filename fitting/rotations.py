@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "euler_nearest",
     "euler_to_rotmat",
     "quat_conjugate",
     "quat_multiply",
@@ -315,6 +316,35 @@ def rotmat_to_euler(R, order: str = "xyz") -> np.ndarray:
     a = np.where(lock, a_lock, a)
     c = np.where(lock, 0.0, c)
     return np.stack([a, b, c], -1)
+
+
+def euler_nearest(angles, ref, order: str = "xyz") -> np.ndarray:
+    """Intrinsic Euler angles (..., 3) -> the angles of the same rotation nearest ``ref``
+    (..., 3), for angle curves that follow on from frame to frame.
+
+    A Tait-Bryan rotation has two sets of angles, (a, b, c) and (a + pi, pi - b, c + pi), each
+    angle good to whole turns; the set nearest ``ref`` is taken (a middle angle past
+    +-pi/2 instead of the flipped principal set). At gimbal lock (b = +-pi/2), where only
+    a +- c is fixed, ``c`` is kept at ``ref``'s and ``a`` takes the rest.
+    """
+    e = _f64(angles)
+    ref = np.broadcast_to(_f64(ref), e.shape)
+    a, b, c = e[..., 0], e[..., 1], e[..., 2]
+    lock = np.abs(np.cos(b)) < 1e-6
+    if lock.any():
+        R = euler_to_rotmat(e, order)
+        for sigma in (1.0, -1.0):
+            moved = np.stack([a + sigma * (c - ref[..., 2]), b, ref[..., 2]], -1)
+            same = np.abs(euler_to_rotmat(moved, order) - R).max(axis=(-2, -1)) < 1e-9
+            take = lock & same
+            a, c = np.where(take, moved[..., 0], a), np.where(take, moved[..., 2], c)
+            lock = lock & ~same
+    best, cost = None, None
+    for cand in (np.stack([a, b, c], -1), np.stack([a + np.pi, np.pi - b, c + np.pi], -1)):
+        cand = cand + 2 * np.pi * np.round((ref - cand) / (2 * np.pi))
+        d = np.sum((cand - ref) ** 2, -1)
+        best, cost = (cand, d) if best is None else (np.where((d < cost)[..., None], cand, best), np.minimum(d, cost))
+    return best
 
 
 def rot6d_to_rotmat(d6) -> np.ndarray:

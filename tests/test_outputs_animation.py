@@ -437,6 +437,38 @@ def test_bvh_header_is_valid_after_each_flush(tmp_path):
     w.close()
 
 
+def test_bvh_euler_channels_are_continuous(tmp_path):
+    """A knee bending through 90° (the middle angle of ZXY, X, at gimbal lock) and a body
+    turning through 180° of yaw: each joint's three angles follow on from the frame before
+    (as Blender's own BVH exporter writes them), so a reader that keys and interpolates the
+    channels (a resampled import, curve filters) moves the joint along its motion. The
+    principal angles jumped: the knee from (0, 89, 0) to (-180, 89, -180), the yaw from 179°
+    to -179°, and an interpolating reader swung the shin and the body round in between."""
+    from mocapd.drivers.outputs.bvh import BvhWriter
+
+    n = 60
+    poses = []
+    for k in range(n):
+        aa = np.zeros((24, 3))
+        aa[0] = Rotation.from_euler("y", 150 + k, degrees=True).as_rotvec()  # 150° .. 209°
+        aa[4] = [np.radians(60 + 1.5 * k), 0.0, 0.0]  # l_knee flexion 60° .. 148.5°
+        aa[18] = Rotation.from_euler("ZXY", [40, 88 + 0.1 * k, -30], degrees=True).as_rotvec()  # near the lock
+        poses.append(make_pose(aa, trans=(0.0, 0.9, 0.0), t_ns=k * 16_666_667))
+    w = BvhWriter(tmp_path / "c.bvh", fps=60, settle=5)
+    for p in poses:
+        w.write(p)
+    w.close()
+    joints, _, rows = parse_bvh((tmp_path / "c.bvh").read_text())
+    assert len(rows) == n
+    assert np.abs(np.diff(rows[:, 3:], axis=0)).max() < 5.0  # degrees between frames: 1.5° of motion a frame
+    col = 3 + 3 * [j["name"] for j in joints if not j.get("end")].index("l_knee")
+    np.testing.assert_allclose(rows[:, col:col + 3], [[0.0, 60 + 1.5 * k, 0.0] for k in range(n)], atol=1e-4)
+    for p, row in zip(poses, rows, strict=True):  # and still the same rotations
+        got = bvh_fk(joints, row)
+        for j, name in enumerate(SMPL_JOINTS):
+            np.testing.assert_allclose(got[name], p.joints_m[j], atol=2e-5)
+
+
 def test_bvh_frames_are_on_a_uniform_time_grid(tmp_path):
     """A live pipeline drops frames: BVH frames are evenly spaced, so a gap's slots are
     interpolated (not squeezed together) and a pose rate above ``fps`` is thinned."""

@@ -130,6 +130,28 @@ def test_euler_gimbal_lock_round_trip():
         rt.euler_to_rotmat(np.zeros(3), "xyx")
 
 
+@pytest.mark.parametrize("order", ["xyz", "zxy", "zyx", "yxz"])
+def test_euler_nearest_same_rotation_nearest_the_reference(order):
+    """Of a rotation's Euler angle sets (two, each angle good to whole turns) the one nearest
+    the reference: a curve through the middle angle's +-90° or past 180° follows on."""
+    rng = np.random.default_rng(11)
+    ang = np.stack([rng.uniform(-np.pi, np.pi, 200), rng.uniform(-1.5, 1.5, 200), rng.uniform(-np.pi, np.pi, 200)], -1)
+    # the other set of the same rotation, some turns away: what a curve could have reached
+    other = np.stack([ang[:, 0] + np.pi, np.pi - ang[:, 1], ang[:, 2] - np.pi], -1)
+    ref = np.where((np.arange(200) % 2 == 0)[:, None], other, ang) + 2 * np.pi * rng.integers(-2, 3, (200, 3))
+    R = rt.euler_to_rotmat(ang, order)
+    got = rt.euler_nearest(rt.rotmat_to_euler(R, order), ref + rng.normal(0, 0.05, ref.shape), order)
+    np.testing.assert_allclose(got, ref, atol=1e-9)
+    np.testing.assert_allclose(rt.euler_to_rotmat(got, order), R, atol=1e-12)
+    # at gimbal lock only a +- c is fixed: c stays the reference's, the rotation is kept
+    for b in (np.pi / 2, -np.pi / 2):
+        R = rt.euler_to_rotmat(np.array([0.3, b, 0.2]), order)
+        got = rt.euler_nearest(rt.rotmat_to_euler(R, order), np.array([0.31, b - 0.01, 0.19]), order)
+        np.testing.assert_allclose(got[2], 0.19, atol=1e-12)
+        np.testing.assert_allclose(rt.euler_to_rotmat(got, order), R, atol=1e-9)
+        np.testing.assert_allclose(got, [0.3, b, 0.2], atol=0.011)  # a moved by what c did
+
+
 @pytest.mark.parametrize("dtype", DTYPES)
 def test_swing_twist_invariants(dtype):
     rng = np.random.default_rng(6)

@@ -6,7 +6,10 @@ bone. Offsets are the median rest offsets of the first 30 poses (scaled,
 metres; y up as SMPL), see :class:`BvhWriter`. Channels: the root has ``Xposition Yposition Zposition
 Zrotation Xrotation Yrotation``, every other joint ``Zrotation Xrotation
 Yrotation``; a joint's local rotation is R = Rz(a) @ Rx(b) @ Ry(c) (intrinsic
-ZXY, angles in degrees, as BVH readers apply them). The root position is the
+ZXY, angles in degrees, as BVH readers apply them), each joint's angles the set
+nearest the frame before (the first frame: nearest the rest pose), so the channels
+are continuous curves: no 360° wrap, and a knee bent past 90° (X, the middle angle)
+reads (0, 120, 0), not (180, 60, 180). The root position is the
 posed pelvis position, the root OFFSET is 0.
 
 Frames are evenly spaced: each pose goes to the slot of a fixed time grid nearest its
@@ -87,8 +90,19 @@ def hierarchy_order() -> list[int]:
     return out
 
 
-def motion_line(pose_aa: np.ndarray, root_pos_m: np.ndarray) -> str:
-    e = np.degrees(rot.rotmat_to_euler(rot.rotvec_to_rotmat(pose_aa), ORDER))  # (24, 3): z, x, y
+def motion_angles(pose_aa: np.ndarray, prev_deg: np.ndarray | None = None) -> np.ndarray:
+    """(24, 3) ZXY angles in degrees of each joint's local rotation, the set nearest
+    ``prev_deg`` (the frame before; None: nearest the rest pose), so each channel follows
+    on from frame to frame (no 360° wrap, no flip through the middle angle's ±90°)."""
+    e = rot.rotmat_to_euler(rot.rotvec_to_rotmat(pose_aa), ORDER)  # (24, 3): z, x, y
+    ref = np.zeros_like(e) if prev_deg is None else np.radians(prev_deg)
+    return np.degrees(rot.euler_nearest(e, ref, ORDER))
+
+
+def motion_line(pose_aa: np.ndarray, root_pos_m: np.ndarray, angles_deg: np.ndarray | None = None) -> str:
+    """One MOTION line; ``angles_deg`` (24, 3): the ZXY angles to write (default
+    :func:`motion_angles` of ``pose_aa``)."""
+    e = motion_angles(pose_aa) if angles_deg is None else angles_deg
     vals = list(root_pos_m)
     for i in hierarchy_order():
         vals += list(e[i])
@@ -127,6 +141,7 @@ class BvhWriter:
         self._offsets: list[np.ndarray] = []
         self._frames_at = 0
         self._grid: GridResampler | None = None  # fixed when the file starts
+        self._angles: np.ndarray | None = None  # the last frame's ZXY angles (degrees)
 
     def _start(self) -> None:
         off = np.median(np.array(self._offsets), axis=0)
@@ -153,10 +168,12 @@ class BvhWriter:
     def _write_frames(self, frames) -> None:
         for (aa0, r0), (aa1, r1), w, filled, _t in frames:
             if filled:
-                self._f.write(motion_line(interpolate_rotvecs(aa0, aa1, w), (1 - w) * r0 + w * r1))
+                aa, root = interpolate_rotvecs(aa0, aa1, w), (1 - w) * r0 + w * r1
                 self.filled += 1
             else:
-                self._f.write(motion_line(aa1, r1))
+                aa, root = aa1, r1
+            self._angles = motion_angles(aa, self._angles)  # on from the frame before
+            self._f.write(motion_line(aa, root, self._angles))
             self.frames += 1
 
     def write(self, pose) -> bool:
