@@ -136,6 +136,50 @@ def test_vmc_bundle_reproduces_smpl_pose():
         np.testing.assert_allclose(P[j] * [-1, 1, 1], pose.joints_m[j], atol=1e-5)
 
 
+def test_vmc_network_down_is_reported_once_and_sending_resumes(caplog):
+    """The network to the avatar's PC goes away (Wi-Fi drops: sendto fails with
+    ENETUNREACH on every pose) and comes back. Each failed pose is counted in ``errors``;
+    the fault is logged once, not once per pose (60 warnings a second, each closing and
+    reopening the socket), and once bundles go out again that is logged too."""
+    import errno
+    import logging
+
+    from mocapd.drivers.outputs.vmc import VmcSink
+
+    sent, down = [], [True]
+
+    class Sock:
+        def sendto(self, data, addr):
+            if down[0]:
+                raise OSError(errno.ENETUNREACH, "Network is unreachable")
+            sent.append(data)
+
+        def close(self):
+            pass
+
+    (s,) = build_sinks([OutputConfig(kind="vmc", host="192.168.1.20", queue=256)])
+    assert isinstance(s, VmcSink)
+    s._open = lambda: setattr(s, "sock", Sock())
+    with caplog.at_level(logging.INFO):
+        s.start()
+        try:
+            for k in range(100):
+                s.submit(make_pose(t_ns=k * 16_666_667))
+            assert wait_for(lambda: s.stats()["errors"] == 100)
+            down[0] = False
+            for k in range(100, 110):
+                s.submit(make_pose(t_ns=k * 16_666_667))
+            assert wait_for(lambda: len(sent) == 10)
+            st = s.stats()
+        finally:
+            s.stop(1.0)
+    assert st["errors"] == 100 and st["send_errors"] == 100 and "unreachable" in st["last_error"]
+    assert st["connected"] and st["processed"] == 10
+    said = [r.getMessage() for r in caplog.records if "vmc" in r.getMessage()]
+    assert sum("unreachable" in m for m in said) == 1, said
+    assert any("sending again" in m for m in said), said
+
+
 def test_vmc_skips_nonfinite():
     (s,) = build_sinks([OutputConfig(kind="vmc", udp_port=free_udp_port())])
     s._open()

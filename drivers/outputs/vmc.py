@@ -32,7 +32,7 @@ import socket
 
 import numpy as np
 
-from mocapd.daemon.errors import DeviceNotAvailable
+from mocapd.daemon.errors import DeviceNotAvailable, MocapError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import rest_offsets, to_yup
 from mocapd.fitting import rotations as rot
@@ -102,6 +102,9 @@ class VmcSink(EventSink):
         self.skipped_nonfinite = 0
         self.bytes_sent = 0
         self._t0_ns: int | None = None  # /VMC/Ext/T counts from the first pose sent
+        self.send_errors = 0  # bundles the network refused (no route: the Wi-Fi is down, ...)
+        self._failing: str | None = None  # the refusal being reported (logged once, not per pose)
+        self._unsent = 0  # bundles refused since the last one that went out
 
     def _open(self) -> None:
         try:
@@ -123,7 +126,20 @@ class VmcSink(EventSink):
         if self._t0_ns is None:
             self._t0_ns = int(pose.timestamp_ns)
         data = build_bundle(pose, (int(pose.timestamp_ns) - self._t0_ns) * 1e-9, bones)
-        self.sock.sendto(data, self.addr)
+        try:
+            self.sock.sendto(data, self.addr)
+        except OSError as e:
+            # no route to the receiver (its network went away), ...: UDP has no connection to
+            # reopen, each pose is the retry; logged when the refusal starts or changes
+            self.send_errors += 1
+            self._unsent += 1
+            if str(e) != self._failing:
+                self._failing = str(e)
+                log.warning("vmc %s:%d: cannot send (%s); each pose is tried again", *self.addr, e)
+            raise MocapError(f"vmc {self.addr[0]}:{self.addr[1]}: cannot send: {e}") from e
+        if self._failing is not None:
+            log.info("vmc %s:%d: sending again (%d poses not sent)", *self.addr, self._unsent)
+            self._failing, self._unsent = None, 0
         self.bytes_sent += len(data)
 
     def _close(self) -> None:
@@ -133,4 +149,4 @@ class VmcSink(EventSink):
 
     def stats(self) -> dict:
         return {**super().stats(), "target": f"{self.addr[0]}:{self.addr[1]}", "bytes_sent": self.bytes_sent,
-                "skipped_nonfinite": self.skipped_nonfinite}
+                "skipped_nonfinite": self.skipped_nonfinite, "send_errors": self.send_errors}
