@@ -136,6 +136,50 @@ def test_vmc_bundle_reproduces_smpl_pose():
         np.testing.assert_allclose(P[j] * [-1, 1, 1], pose.joints_m[j], atol=1e-5)
 
 
+def test_vmc_network_down_is_reported_once_and_sending_resumes(caplog):
+    """The network to the avatar's PC goes away (Wi-Fi drops: sendto fails with
+    ENETUNREACH on every pose) and comes back. Each failed pose is counted in ``errors``;
+    the fault is logged once, not once per pose (60 warnings a second, each closing and
+    reopening the socket), and once bundles go out again that is logged too."""
+    import errno
+    import logging
+
+    from mocapd.drivers.outputs.vmc import VmcSink
+
+    sent, down = [], [True]
+
+    class Sock:
+        def sendto(self, data, addr):
+            if down[0]:
+                raise OSError(errno.ENETUNREACH, "Network is unreachable")
+            sent.append(data)
+
+        def close(self):
+            pass
+
+    (s,) = build_sinks([OutputConfig(kind="vmc", host="192.168.1.20", queue=256)])
+    assert isinstance(s, VmcSink)
+    s._open = lambda: setattr(s, "sock", Sock())
+    with caplog.at_level(logging.INFO):
+        s.start()
+        try:
+            for k in range(100):
+                s.submit(make_pose(t_ns=k * 16_666_667))
+            assert wait_for(lambda: s.stats()["errors"] == 100)
+            down[0] = False
+            for k in range(100, 110):
+                s.submit(make_pose(t_ns=k * 16_666_667))
+            assert wait_for(lambda: len(sent) == 10)
+            st = s.stats()
+        finally:
+            s.stop(1.0)
+    assert st["errors"] == 100 and st["send_errors"] == 100 and "unreachable" in st["last_error"]
+    assert st["connected"] and st["processed"] == 10
+    said = [r.getMessage() for r in caplog.records if "vmc" in r.getMessage()]
+    assert sum("unreachable" in m for m in said) == 1, said
+    assert any("sending again" in m for m in said), said
+
+
 def test_vmc_skips_nonfinite():
     (s,) = build_sinks([OutputConfig(kind="vmc", udp_port=free_udp_port())])
     s._open()
@@ -437,6 +481,38 @@ def test_bvh_header_is_valid_after_each_flush(tmp_path):
     w.close()
 
 
+def test_bvh_euler_channels_are_continuous(tmp_path):
+    """A knee bending through 90° (the middle angle of ZXY, X, at gimbal lock) and a body
+    turning through 180° of yaw: each joint's three angles follow on from the frame before
+    (as Blender's own BVH exporter writes them), so a reader that keys and interpolates the
+    channels (a resampled import, curve filters) moves the joint along its motion. The
+    principal angles jumped: the knee from (0, 89, 0) to (-180, 89, -180), the yaw from 179°
+    to -179°, and an interpolating reader swung the shin and the body round in between."""
+    from mocapd.drivers.outputs.bvh import BvhWriter
+
+    n = 60
+    poses = []
+    for k in range(n):
+        aa = np.zeros((24, 3))
+        aa[0] = Rotation.from_euler("y", 150 + k, degrees=True).as_rotvec()  # 150° .. 209°
+        aa[4] = [np.radians(60 + 1.5 * k), 0.0, 0.0]  # l_knee flexion 60° .. 148.5°
+        aa[18] = Rotation.from_euler("ZXY", [40, 88 + 0.1 * k, -30], degrees=True).as_rotvec()  # near the lock
+        poses.append(make_pose(aa, trans=(0.0, 0.9, 0.0), t_ns=k * 16_666_667))
+    w = BvhWriter(tmp_path / "c.bvh", fps=60, settle=5)
+    for p in poses:
+        w.write(p)
+    w.close()
+    joints, _, rows = parse_bvh((tmp_path / "c.bvh").read_text())
+    assert len(rows) == n
+    assert np.abs(np.diff(rows[:, 3:], axis=0)).max() < 5.0  # degrees between frames: 1.5° of motion a frame
+    col = 3 + 3 * [j["name"] for j in joints if not j.get("end")].index("l_knee")
+    np.testing.assert_allclose(rows[:, col:col + 3], [[0.0, 60 + 1.5 * k, 0.0] for k in range(n)], atol=1e-4)
+    for p, row in zip(poses, rows, strict=True):  # and still the same rotations
+        got = bvh_fk(joints, row)
+        for j, name in enumerate(SMPL_JOINTS):
+            np.testing.assert_allclose(got[name], p.joints_m[j], atol=2e-5)
+
+
 def test_bvh_frames_are_on_a_uniform_time_grid(tmp_path):
     """A live pipeline drops frames: BVH frames are evenly spaced, so a gap's slots are
     interpolated (not squeezed together) and a pose rate above ``fps`` is thinned."""
@@ -588,6 +664,37 @@ def test_amass_trans_of_a_camera_frame_pose_with_the_pelvis_off_the_origin(body,
     z = np.load(tmp_path / "cam.npz")
     got = m.joints(z["poses"][0], z["betas"], z["trans"][0], float(z["scale"][0]))[0]
     np.testing.assert_allclose(got, J @ np.diag([1.0, -1.0, -1.0]), atol=1e-9)
+
+
+def test_websocket_client_that_sends_messages_keeps_getting_poses():
+    """Clients may send (a web page's "subscribe" or keep-alive text, junk, a binary frame): the
+    sink reads and drops them. It never read them, so after websockets' max_queue of them the
+    library stopped reading the connection, the client's pongs with it, and that client got
+    IN_FLIGHT more poses and then none for the rest of its connection."""
+    from websockets.sync.client import connect
+
+    s = ws_sink(queue=64)
+    got: list[int] = []
+    stop = threading.Event()
+    try:
+        with connect(f"ws://127.0.0.1:{s.port}/") as ws:
+            assert json.loads(ws.recv(timeout=2))["type"] == "hello"
+            for k in range(20):
+                ws.send(f"junk {k}")
+            ws.send(b"\x00\xff not json")
+            th = _read_seqs(ws, got, stop)
+            aa = np.zeros((24, 3))
+            for i in range(60):
+                s.submit(make_pose(aa, seq=i))
+                time.sleep(0.01)
+            assert wait_for(lambda: got and got[-1] == 59, 5.0), got[-3:]
+            assert len(got) > 30, len(got)  # not a window's worth and then silence
+            stop.set()
+            th.join(2)
+            assert s.stats()["clients"] == 1 and s.stats()["client_messages"] == 21
+    finally:
+        stop.set()
+        s.stop(1.0)
 
 
 def test_websocket_stops_promptly_with_clients_connected():
