@@ -295,7 +295,10 @@ def _hist_quantile(samples: list[tuple[dict, float]], q: float, match: dict) -> 
 
 
 def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
-    """A short table of a scrape: per-stage fps and latency, cameras, tracking, sinks."""
+    """A short table of a scrape: per-stage fps and latency, cameras, tracking, sinks. A daemon
+    still building its first pipeline (``mocapd_starting``) is said to be starting."""
+    if any(v for _, v in m.get("mocapd_starting", [])):
+        return "starting: the daemon is building its pipeline (cameras, model, outputs); no frames yet"
     lines = []
     fps = {lb["stage"]: v for lb, v in m.get("mocapd_stage_fps", [])}
     stages = sorted({lb["stage"] for lb, _ in m.get("mocapd_stage_latency_seconds_count", [])})

@@ -162,7 +162,12 @@ class PreviewServer:
         self._thread = threading.Thread(target=self._run_loop, name="preview-server", daemon=True)
         self._thread.start()
         if not self._ready.wait(timeout) or self._start_error:
-            raise OSError(f"preview server did not start on {self.host}:{self.port}: {self._start_error}")
+            cause = self._start_error
+            err = OSError(f"preview server did not start on {self.host}:{self.port}: "
+                          f"{cause if cause is not None else f'not serving after {timeout:g} s'}")
+            err.errno = getattr(cause, "errno", None)  # (EADDRINUSE: the port is taken; the daemon retries)
+            self.stop(timeout=0.0)  # (a loop that was only slow does not serve on behind the error)
+            raise err from cause
         self._encoder = threading.Thread(target=self._encode_loop, name="preview-encoder", daemon=True)
         self._encoder.start()
         log.info("preview at %s", self.url)

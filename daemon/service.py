@@ -13,6 +13,11 @@ set flags (and wake the main loop through ``signal.set_wakeup_fd``):
 - SIGUSR1: emergency stop (latched) of every sink. A latched e-stop carries over
   a reload: the new sinks' latch is tripped before they start (safe-off only).
 
+The metrics and preview endpoints are served before the pipeline is built (``mocapd status``
+answers "starting" meanwhile). One that cannot listen (its port taken) is reported once, naming
+the address and its config key, and tried again with a growing back-off while capture and
+outputs run on; it comes up when the port frees (:class:`_EndpointDown`).
+
 The service follows the sinks' latch whatever tripped it (an ``estop_input`` too):
 ``estop_latched``, the preview page and ``STATUS=``.
 
@@ -25,6 +30,7 @@ or clears (``E-STOP LATCHED (<reason>)`` while it holds), ``WATCHDOG=1`` every h
 from __future__ import annotations
 
 import dataclasses
+import errno
 import gc
 import logging
 import os
@@ -49,6 +55,11 @@ LOG_STATUS_EVERY_S = 60.0
 #: how often the main loop looks at the sinks' latch (an e-stop input trips it on a sink's
 #: thread): the preview page and STATUS= follow within this
 ESTOP_POLL_S = 0.1
+
+#: a metrics or preview endpoint that cannot listen is tried again after this, the wait doubling
+#: up to ENDPOINT_RETRY_MAX_S (a device fault's rule: reported, retried, never fatal)
+ENDPOINT_RETRY_MIN_S = 1.0
+ENDPOINT_RETRY_MAX_S = 30.0
 
 _PRIORITY = {logging.DEBUG: 7, logging.INFO: 6, logging.WARNING: 4, logging.ERROR: 3, logging.CRITICAL: 2}
 
@@ -99,7 +110,8 @@ def release_freed_memory() -> bool:
 
 class _RegistryProxy:
     """A collector that serves the *current* pipeline's metrics (survives reloads; each new
-    pipeline's counters and histograms go on from the one it replaced: ``carry_over``)."""
+    pipeline's counters and histograms go on from the one it replaced: ``carry_over``). Before
+    the first pipeline is built it serves ``mocapd_starting 1`` (``mocapd status``: starting)."""
 
     def __init__(self, svc: Service):
         self.svc = svc
@@ -108,9 +120,37 @@ class _RegistryProxy:
         return []
 
     def collect(self):
+        from prometheus_client.core import GaugeMetricFamily
+
         p = self.svc.pipeline
         if p is not None:
             yield from p.metrics.registry.collect()
+        else:
+            yield GaugeMetricFamily("mocapd_starting", "1 while the daemon builds its first pipeline "
+                                    "(cameras, model, outputs): no frames yet", value=1.0)
+
+
+class _EndpointDown:
+    """A metrics or preview endpoint that could not listen: when to try it again. The wait
+    doubles from ``ENDPOINT_RETRY_MIN_S`` to ``ENDPOINT_RETRY_MAX_S``; the address tried is the
+    one the daemon started with (a reload does not move an endpoint)."""
+
+    def __init__(self, section: str, host: str, port: int, now: float):
+        self.section, self.host, self.port = section, host, port
+        self.tries = 1
+        self.since = now
+        self.delay = ENDPOINT_RETRY_MIN_S
+        self.next_try = now + self.delay
+
+    def failed(self, now: float) -> None:
+        self.tries += 1
+        self.delay = min(self.delay * 2.0, ENDPOINT_RETRY_MAX_S)
+        self.next_try = now + self.delay
+
+    @property
+    def note(self) -> str:
+        """For STATUS= and ``mocapd estop --status``."""
+        return f"{self.section} not served ({self.host}:{self.port} taken or unavailable; retrying)"
 
 
 def _hardware_outputs(cfg) -> list[str]:
@@ -164,6 +204,8 @@ class Service:
         self.metrics_server = None
         self.preview = None
         self.control = None
+        self.endpoints_down: dict[str, _EndpointDown] = {}  # "metrics" / "preview": retried
+        self._endpoint_cfg: Config | None = None  # the config the endpoints were started with
         self.should_exit = False
         self.force_exit = False
         self.reload_requested = False
@@ -257,11 +299,14 @@ class Service:
         return (getattr(p, "estop_reason", "") if p is not None else "") or self._estop_carry_reason
 
     def _status_line(self) -> str:
-        """STATUS= text: the pipeline's line, and the e-stop while it is latched."""
+        """STATUS= text: the pipeline's line, the e-stop while it is latched and an endpoint
+        that is not served (its port taken)."""
         line = self.pipeline.status_line() if self.pipeline is not None else ""
         if self.estop_latched:
             why = self._estop_reason()
             line += f", E-STOP LATCHED{f' ({why})' if why else ''}"
+        for down in list(self.endpoints_down.values()):
+            line += f", {down.note}"
         return line
 
     def _components_for_build(self) -> Components:
@@ -315,12 +360,14 @@ class Service:
         """Load and validate the config (ConfigError names the key), start
         metrics, preview and the pipeline. READY=1 comes later, with the first frame."""
         self.cfg = load_config(self.config_path, check_files=True)  # (at least one camera, too)
+        self._endpoint_cfg = self.cfg
         if logging.getLogger().level != logging.DEBUG:
             logging.getLogger().setLevel(getattr(logging, self.cfg.daemon.log_level.upper()))
         # the control socket first: a daemon that another one already serves here refuses before
         # it opens a port or a device (both would drive the actuators, one e-stop reaching one)
         self._start_control()
         self._start_preview(self.cfg)
+        self._start_metrics(self.cfg)  # (before the build: `mocapd status` answers "starting")
         # What exists now (modules, the config) is exempt from the cycle collector until the
         # shutdown: the collection each reload makes of the replaced pipeline
         # (release_freed_memory) then walks only what came after, a pipeline's objects, not
@@ -329,7 +376,6 @@ class Service:
             gc.freeze()
             self._gc_frozen = True
         self.pipeline = self._build(self.cfg)
-        self._start_metrics(self.cfg)
         log.info("mocapd running (pid %d, config %s)", os.getpid(), self.cfg.source)
 
     def _start_metrics(self, cfg: Config) -> None:
@@ -343,9 +389,61 @@ class Service:
         reg.register(_RegistryProxy(self))
         try:
             self.metrics_server = MetricsServer(reg, cfg.metrics.host, cfg.metrics.port)
-            log.info("metrics on %s", self.metrics_server.url)
         except OSError as e:
-            log.error("metrics: cannot listen on %s:%d: %s (running without)", cfg.metrics.host, cfg.metrics.port, e)
+            self._endpoint_failed("metrics", cfg.metrics.host, cfg.metrics.port, e, cfg.source)
+            return
+        self._endpoint_up("metrics", self.metrics_server.url)
+
+    def _endpoint_failed(self, section: str, host: str, port: int, e: OSError, source) -> None:
+        """An endpoint that cannot listen: reported (the first time in full: the address, the
+        config key, what runs on) and tried again later (:meth:`_retry_endpoints`). Not fatal: the
+        page and the metrics watch the capture, they do not drive it, and a port another process
+        holds is as much a fault outside the daemon as a serial port someone else opened."""
+        now = time.monotonic()
+        down = self.endpoints_down.get(section)
+        if down is not None:
+            down.failed(now)
+            detail = e.__cause__ if isinstance(e.__cause__, OSError) else e
+            log.warning("%s: still cannot listen on %s:%d (%s; %d tries in %.0f s); next try in %.0f s",
+                        section, host, port, detail, down.tries, now - down.since, down.delay)
+            return
+        down = self.endpoints_down[section] = _EndpointDown(section, host, port, now)
+        detail = e.__cause__ if isinstance(e.__cause__, OSError) else e  # (the preview wraps the bind's error)
+        where = source or "the shipped default config"
+        if getattr(e, "errno", None) == errno.EADDRINUSE:
+            why = (f"the port is taken by another process (stop it, or give [{section}] port in {where} "
+                   "another port, 0 for any free one)")
+        else:
+            why = f"check [{section}] host = {host!r} and port = {port} in {where}"
+        page = (" The page's E-STOP button is unavailable until then; `mocapd estop` and "
+                "kill -USR1 still latch the stop." if section == "preview" else "")
+        log.error("%s: cannot listen on %s:%d (%s): %s. Capture and outputs run on without it; it is "
+                  "tried again every %g s to %g s until it listens.%s", section, host, port, detail, why,
+                  ENDPOINT_RETRY_MIN_S, ENDPOINT_RETRY_MAX_S, page)
+
+    def _endpoint_up(self, section: str, url: str) -> None:
+        down = self.endpoints_down.pop(section, None)
+        if down is None:
+            log.info("%s on %s", section, url)
+        else:
+            log.warning("%s on %s (after %.0f s and %d failed tries to listen)", section, url,
+                        time.monotonic() - down.since, down.tries)
+
+    def _retry_endpoints(self, now: float) -> bool:
+        """Try the endpoints whose back-off has passed (main loop); True when one came up. They
+        start with the config the daemon started with: a reload keeps an endpoint's address
+        until a restart."""
+        cfg = self._endpoint_cfg or self.cfg
+        up = False
+        for section, down in list(self.endpoints_down.items()):
+            if now < down.next_try:
+                continue
+            if section == "metrics":
+                self._start_metrics(cfg)
+            else:
+                self._start_preview(cfg)
+            up = up or section not in self.endpoints_down
+        return up
 
     def _start_control(self) -> None:
         """Serve the control socket. Another live daemon serving it (ControlInUse) is fatal: two
@@ -393,11 +491,18 @@ class Service:
             log.info("preview not available: %s", e)
             return
         try:
-            self.preview = PreviewServer.from_config(cfg.preview, on_estop=self.request_estop).start()
-            log.info("preview on %s", self.preview.url)
+            preview = PreviewServer.from_config(cfg.preview, on_estop=self.request_estop).start()
+        except OSError as e:  # the port taken (or the host no address here): tried again later
+            self._endpoint_failed("preview", cfg.preview.host, cfg.preview.port, e, cfg.source)
+            return
         except Exception as e:  # the page is optional: never fail the daemon for it
             log.error("preview: cannot start: %s", e)
-            self.preview = None
+            return
+        if self.pipeline is not None:  # a late start (the port freed): feed it from the running one
+            preview.watch(self.pipeline)
+        preview.set_estop(self.estop_latched)
+        self.preview = preview
+        self._endpoint_up("preview", preview.url)
 
     def _stop_preview(self, timeout: float) -> bool:
         try:
@@ -454,6 +559,8 @@ class Service:
                 if self.preview is not None:
                     self.preview.set_estop(latched)
                 next_status = now  # STATUS= says so at once
+            if self.endpoints_down and self._retry_endpoints(now):  # a port that was taken, freed
+                next_status = now  # (STATUS= drops its "not served" at once)
             p = self.pipeline
             if not self.ready_sent and p.first_frame:
                 self.ready_sent = True

@@ -6,6 +6,8 @@ sends them to itself from a helper thread) with fake stages.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import signal
 import socket
@@ -19,7 +21,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from daemon_fakes import FakeRig, FakeSink, make_components, wait_until  # noqa: E402
+from daemon_fakes import FakeFitter, FakeRig, FakeSink, make_components, wait_until  # noqa: E402
 
 from mocapd.daemon.errors import ConfigError  # noqa: E402
 from mocapd.daemon.notify import Notifier  # noqa: E402
@@ -932,3 +934,120 @@ def test_a_clear_after_the_latched_fanout_was_built_holds(tmp_path, caplog):
 
     _run_with(svc, script, caplog)
     assert out["r"] == (True, False, False)
+
+
+def _held_port() -> socket.socket:
+    """A listening socket on a free 127.0.0.1 port: what another process holding it looks like."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    return s
+
+
+def test_a_taken_metrics_or_preview_port_is_reported_retried_and_served_once_it_frees(tmp_path, monkeypatch,
+                                                                                     caplog):
+    """The metrics and preview servers were tried once at start-up: a port another process held
+    left the daemon without them until a restart ("running without"). Capture and outputs run on
+    (a device fault's rule), the problem is said naming the address, the key and the file, STATUS=
+    carries it, and each endpoint comes up once its port frees, the page fed from the running
+    pipeline and told a stop latched meanwhile."""
+    pytest.importorskip("mocapd.daemon.preview")
+    from websockets.sync.client import connect
+
+    import mocapd.daemon.service as service
+    from mocapd.daemon.metrics import scrape
+
+    monkeypatch.setattr(service, "ENDPOINT_RETRY_MIN_S", 0.05, raising=False)
+    monkeypatch.setattr(service, "ENDPOINT_RETRY_MAX_S", 0.2, raising=False)
+    hold_m, hold_p = _held_port(), _held_port()
+    pm, pp = hold_m.getsockname()[1], hold_p.getsockname()[1]
+    text = write_cfg(tmp_path / "m.toml", metrics="true").read_text()
+    text = text.replace("port = 0", f"port = {pm}").replace("[preview]\nenabled = false",
+                                                            f"[preview]\nenabled = true\nport = {pp}")
+    cfg = tmp_path / "m.toml"
+    cfg.write_text(text)
+    lis = NotifyListener(str(tmp_path / "notify.sock"))
+    svc = Service(cfg, make_components(FakeRig(fps=100)), Notifier(env={"NOTIFY_SOCKET": str(tmp_path / "notify.sock")}))
+    seen = {}
+
+    def script():
+        try:
+            assert svc.started.wait(5)
+            n = svc.pipeline.published
+            assert wait_until(lambda: svc.pipeline.published > n + 10, 5)  # the capture runs on
+            assert wait_until(lambda: any(f"metrics not served (127.0.0.1:{pm}" in ln and
+                                          f"preview not served (127.0.0.1:{pp}" in ln for ln in lis.lines()), 3)
+            assert wait_until(lambda: min(d.tries for d in svc.endpoints_down.values()) >= 3, 5)  # retried
+            seen["down"] = (svc.metrics_server, svc.preview, sorted(svc.endpoints_down))
+            kill(signal.SIGUSR1)  # latched while the page is down
+            assert wait_until(lambda: svc.estop_latched, 3)
+            hold_m.close()
+            hold_p.close()
+            assert wait_until(lambda: svc.metrics_server is not None and svc.preview is not None, 5)
+            seen["up"] = sorted(svc.endpoints_down)
+            seen["metrics"] = scrape(f"http://127.0.0.1:{pm}/metrics")
+            with connect(f"ws://127.0.0.1:{pp}/ws", open_timeout=5) as ws:
+                msgs = [json.loads(ws.recv(timeout=5))]
+                t_end = time.monotonic() + 5
+                while msgs[-1]["type"] != "pose" and time.monotonic() < t_end:
+                    msgs.append(json.loads(ws.recv(timeout=5)))
+            seen["page"] = msgs
+            n_status = len(lis.msgs)
+            assert wait_until(lambda: any("poses/s" in m for _, m in lis.msgs[n_status:]), 3)
+            seen["status_after"] = [m for _, m in lis.msgs[n_status:] if m.startswith("STATUS=")]
+        finally:
+            kill(signal.SIGTERM)
+
+    try:
+        _run_with(svc, script, caplog, join_s=20.0)
+    finally:
+        hold_m.close()
+        hold_p.close()
+        lis.close()
+    assert seen["down"] == (None, None, ["metrics", "preview"])
+    first = {r.getMessage().split(":", 1)[0]: r.getMessage() for r in caplog.records if r.levelname == "ERROR"}
+    for section, port in (("metrics", pm), ("preview", pp)):
+        msg = first[section]
+        assert f"127.0.0.1:{port}" in msg and "the port is taken" in msg, msg
+        assert f"[{section}] port in {cfg}" in msg and "run on" in msg, msg
+    assert "E-STOP" in first["preview"] and "mocapd estop" in first["preview"]
+    assert seen["up"] == []
+    assert seen["metrics"]["mocapd_poses_published_total"][0][1] > 10
+    page = seen["page"]
+    assert page[0]["type"] == "hello" and page[0]["estop"] is True  # told the stop latched meanwhile
+    assert page[-1]["type"] == "pose"  # fed from the pipeline that was running
+    assert seen["status_after"] and not any("not served" in m for m in seen["status_after"])
+
+
+def test_status_answers_starting_while_the_first_pipeline_is_built(tmp_path):
+    """``mocapd status`` during start-up said "cannot reach the daemon's metrics ... Connection
+    refused" (the endpoint came after the build: cameras opened, model loaded), as for a daemon
+    that is not running; it is served first now and says the daemon is starting."""
+    from mocapd.daemon.metrics import format_status, scrape
+
+    gate = threading.Event()
+    fitter = FakeFitter()
+    comp = dataclasses.replace(make_components(FakeRig(fps=100)),
+                               make_fitter=lambda cfg: (gate.wait(10), fitter)[1])
+    svc = Service(write_cfg(tmp_path / "m.toml", metrics="true"), comp, Notifier(env={}))
+    seen = {}
+
+    def script():
+        try:
+            assert wait_until(lambda: svc.metrics_server is not None, 10)
+            url = svc.metrics_server.url
+            seen["starting"] = format_status(scrape(url))
+            seen["cli"] = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "status", "--url", url],
+                                         capture_output=True, text=True, timeout=60)
+            gate.set()
+            assert svc.started.wait(10)
+            assert wait_until(lambda: svc.pipeline.published > 5, 5)
+            seen["running"] = format_status(scrape(url))
+        finally:
+            gate.set()
+            kill(signal.SIGTERM)
+
+    _run_with(svc, script, join_s=70.0)
+    assert seen["starting"].startswith("starting:"), seen["starting"]
+    assert seen["cli"].returncode == 0 and "starting" in seen["cli"].stdout, seen["cli"].stderr
+    assert "starting" not in seen["running"] and "tracking:" in seen["running"]
