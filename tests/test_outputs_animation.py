@@ -52,6 +52,8 @@ def test_vmc_time_steps_with_the_poses_after_long_uptime():
     sent = []
 
     class Sock:
+        family = socket.AF_INET
+
         def sendto(self, data, addr):
             sent.append(data)
 
@@ -149,6 +151,8 @@ def test_vmc_network_down_is_reported_once_and_sending_resumes(caplog):
     sent, down = [], [True]
 
     class Sock:
+        family = socket.AF_INET
+
         def sendto(self, data, addr):
             if down[0]:
                 raise OSError(errno.ENETUNREACH, "Network is unreachable")
@@ -178,6 +182,82 @@ def test_vmc_network_down_is_reported_once_and_sending_resumes(caplog):
     said = [r.getMessage() for r in caplog.records if "vmc" in r.getMessage()]
     assert sum("unreachable" in m for m in said) == 1, said
     assert any("sending again" in m for m in said), said
+
+
+def _osc_server(host):
+    from pythonosc import dispatcher, osc_server
+
+    got: list[str] = []
+    d = dispatcher.Dispatcher()
+    d.set_default_handler(lambda addr, *args: got.append(addr))
+    cls = osc_server.ThreadingOSCUDPServer
+    if ":" in host:
+        cls = type("V6Server", (cls,), {"address_family": socket.AF_INET6})
+    server = cls((host, 0), d)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    return server, got
+
+
+def test_vmc_host_name_is_resolved_once_not_for_every_pose(monkeypatch):
+    """A receiver named by host name (an mDNS ``avatar-pc.local``): the name is looked up when
+    the sink opens, and again only every RESOLVE_EVERY_S; ``sendto`` with the name looked it
+    up for every pose, in the sink's thread (a slow resolver held every bundle up)."""
+    from mocapd.drivers.outputs import vmc
+
+    server, got = _osc_server("127.0.0.1")
+    lookups, real = [], socket.getaddrinfo
+
+    def getaddrinfo(host, *a, **kw):
+        lookups.append(host)
+        return real("127.0.0.1" if host == "avatar-pc.local" else host, *a, **kw)
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+    (s,) = build_sinks([OutputConfig(kind="vmc", host="avatar-pc.local", udp_port=server.server_address[1],
+                                     queue=64)])
+    s.start()
+    try:
+        for k in range(40):
+            s.submit(make_pose(t_ns=k * 16_666_667))
+            time.sleep(0.002)
+        assert wait_for(lambda: got.count("/VMC/Ext/T") == 40), got.count("/VMC/Ext/T")
+        assert lookups.count("avatar-pc.local") == 1, lookups
+        monkeypatch.setattr(vmc, "RESOLVE_EVERY_S", 0.0)  # due again: looked up before the next send
+        s.submit(make_pose(t_ns=41 * 16_666_667))
+        assert wait_for(lambda: got.count("/VMC/Ext/T") == 41)
+        assert lookups.count("avatar-pc.local") == 2, lookups
+    finally:
+        s.stop(1.0)
+        server.shutdown()
+        server.server_close()
+
+
+def test_vmc_to_an_ipv6_receiver_and_an_unknown_host():
+    server, got = _osc_server("::1")
+    (s,) = build_sinks([OutputConfig(kind="vmc", host="::1", udp_port=server.server_address[1])])
+    s.start()
+    try:
+        s.submit(make_pose())
+        assert wait_for(lambda: "/VMC/Ext/T" in got)  # an AF_INET socket refused "::1"
+    finally:
+        s.stop(1.0)
+        server.shutdown()
+        server.server_close()
+
+
+def test_vmc_unresolvable_host_is_a_retried_open_error_naming_it(monkeypatch):
+    def getaddrinfo(host, *a, **kw):
+        raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")
+
+    monkeypatch.setattr(socket, "getaddrinfo", getaddrinfo)
+    (s,) = build_sinks([OutputConfig(kind="vmc", host="avatar-pc.local")])
+    s.start()
+    try:
+        s.submit(make_pose())
+        assert wait_for(lambda: s.stats()["errors"] >= 2)  # retried with back-off, not dead
+        st = s.stats()
+    finally:
+        s.stop(1.0)
+    assert not st["connected"] and "avatar-pc.local:39539: cannot resolve the host" in st["last_error"]
 
 
 def test_vmc_skips_nonfinite():

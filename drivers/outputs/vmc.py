@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import time
 
 import numpy as np
 
@@ -39,6 +40,7 @@ from mocapd.fitting import rotations as rot
 
 log = logging.getLogger(__name__)
 DEFAULT_PORT = 39539
+RESOLVE_EVERY_S = 30.0  # a host name is looked up again this often (its address may change)
 
 # SMPL joint index -> Unity HumanBodyBones name
 SMPL_TO_UNITY = {
@@ -105,13 +107,48 @@ class VmcSink(EventSink):
         self.send_errors = 0  # bundles the network refused (no route: the Wi-Fi is down, ...)
         self._failing: str | None = None  # the refusal being reported (logged once, not per pose)
         self._unsent = 0  # bundles refused since the last one that went out
+        self._dest: tuple | None = None  # the resolved socket address sent to
+        self._resolved_at = 0.0
+
+    def _resolve(self) -> tuple[int, tuple]:
+        """(address family, socket address) of ``host:udp_port``: looked up here, at the open
+        and every RESOLVE_EVERY_S, not by every ``sendto`` (a name, e.g. an mDNS ``.local``
+        one, was resolved for every pose, in the sink's thread). A name with an IPv4 address
+        is sent to there (VMC receivers listen on IPv4; ``localhost`` may list ::1 first); an
+        IPv6-only one, or an IPv6 literal, over IPv6."""
+        host, port = self.addr
+        try:
+            infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+        except (socket.gaierror, UnicodeError) as e:
+            raise DeviceNotAvailable(f"vmc {host}:{port}: cannot resolve the host ({e})") from e
+        v4 = [i for i in infos if i[0] == socket.AF_INET]
+        family, _, _, _, dest = (v4 or infos)[0]
+        self._resolved_at = time.monotonic()
+        return family, dest
 
     def _open(self) -> None:
         try:
             import pythonosc  # noqa: F401
         except ImportError as e:
             raise DeviceNotAvailable("python-osc is not installed") from e
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        family, self._dest = self._resolve()
+        self.sock = socket.socket(family, socket.SOCK_DGRAM)
+
+    def _refresh_address(self) -> None:
+        """The name looked up again (RESOLVE_EVERY_S); a new address of another family reopens
+        the socket; a failed lookup keeps sending to the address it had."""
+        try:
+            family, dest = self._resolve()
+        except DeviceNotAvailable as e:
+            self._resolved_at = time.monotonic()
+            log.warning("%s; still sending to %s", e, self._dest[0])
+            return
+        if dest != self._dest:
+            log.info("vmc %s:%d: now at %s", *self.addr, dest[0])
+            if family != self.sock.family:
+                self.sock.close()
+                self.sock = socket.socket(family, socket.SOCK_DGRAM)
+            self._dest = dest
 
     def _handle(self, pose) -> None:
         if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
@@ -126,8 +163,10 @@ class VmcSink(EventSink):
         if self._t0_ns is None:
             self._t0_ns = int(pose.timestamp_ns)
         data = build_bundle(pose, (int(pose.timestamp_ns) - self._t0_ns) * 1e-9, bones)
+        if time.monotonic() - self._resolved_at >= RESOLVE_EVERY_S:
+            self._refresh_address()
         try:
-            self.sock.sendto(data, self.addr)
+            self.sock.sendto(data, self._dest)
         except OSError as e:
             # no route to the receiver (its network went away), ...: UDP has no connection to
             # reopen, each pose is the retry; logged when the refusal starts or changes
