@@ -384,10 +384,19 @@ class Kinematics:
 
     # ------------------------------------------------------------------ shape
     def shape(self, betas) -> ShapeState:
-        """Rest quantities for ``betas`` ((B',) padded with zeros, or None)."""
+        """Rest quantities for ``betas`` ((B',) padded with zeros, or None). As
+        ``BodyModel`` does, B' > B betas are taken only with zeros past B, and one shape only:
+        a ValueError otherwise (the extra ones were dropped silently, and (T, B) betas were
+        read as one long vector: keypoints that were not the body model's)."""
         b = np.zeros(self.n_betas)
         if betas is not None:
-            bb = np.asarray(betas, dtype=np.float64).ravel()
+            bb = np.asarray(betas, dtype=np.float64)
+            if bb.ndim > 2 or (bb.ndim == 2 and bb.shape[0] != 1):
+                raise ValueError(f"betas must be (B,), got {bb.shape}")
+            bb = bb.ravel()
+            if bb.size > self.n_betas and np.any(bb[self.n_betas :] != 0):
+                raise ValueError(f"{bb.size} betas given, the model has {self.n_betas} (the "
+                                 "extra ones must be 0)")  # fmt: skip
             b[: bb.size] = bb[: self.n_betas]
         v = self._shape_base + self._shape_lin @ b
         n3 = N_JOINTS * 3

@@ -33,6 +33,23 @@ def test_kinematics_matches_body_model(posedirs):
     np.testing.assert_allclose(k.forward(th, k.shape(be)).g, m.joints(th, be)[0], atol=1e-12)
 
 
+def test_kinematics_takes_the_betas_the_body_model_takes():
+    """Kinematics.shape (the streaming fit's and the refiner's) dropped betas past the model's
+    B silently and read (T, B) betas as one long vector (their first row), where BodyModel
+    refuses both: keypoints that ``body.keypoints(pose, betas)`` did not reproduce."""
+    m = make_toy_body()
+    k = Kinematics(m)
+    th, be = np.random.default_rng(4).normal(scale=0.5, size=(24, 3)), np.full(10, 0.3)
+    for ok in (be, be[:4], np.r_[be, 0.0, 0.0], be[None]):  # shorter, zero-padded, (1, B)
+        np.testing.assert_allclose(k.forward(th, k.shape(ok)).kp, m.keypoints(th, ok)[0], atol=1e-12)
+    for bad, msg in ((np.r_[be, 0.5], r"11 betas given, the model has 10 \(the extra ones must be 0\)"),
+                     (np.tile(be, (2, 1)), r"betas must be \(B,\), got \(2, 10\)")):  # fmt: skip
+        with pytest.raises(ValueError, match=msg):
+            k.shape(bad)
+        with pytest.raises(ValueError):
+            m.rest_keypoints(bad)
+
+
 def test_kinematics_jacobians(toy):
     k = Kinematics(toy)
     rng = np.random.default_rng(1)
