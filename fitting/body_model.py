@@ -56,7 +56,7 @@ import numpy as np
 
 from mocapd.daemon.errors import ModelError
 from mocapd.fitting.rotations import rotvec_to_rotmat
-from mocapd.fitting.types import HALPE_26, HALPE_BONES, N_JOINTS, N_KP, SMPL_JOINTS
+from mocapd.fitting.types import HALPE_26, HALPE_BONES, N_JOINTS, N_KP, SMPL_JOINTS, SMPL_PARENTS
 
 __all__ = ["BodyModel", "KeypointPairs", "load_body_model", "save_body_model", "OPEN_BODY_PATH"]
 
@@ -197,6 +197,12 @@ class BodyModel:
             (self.parents[1:] < 0) | (self.parents[1:] >= np.arange(1, N_JOINTS))
         ):
             raise ModelError(f"body model {self.name!r}: parents must be topologically ordered")
+        if not np.array_equal(self.parents, SMPL_PARENTS):  # KAMA's rules, the prior's axes and
+            # every pose consumer read joint j as SMPL's joint j: another tree is another body
+            j = int(np.argmax(self.parents != SMPL_PARENTS))
+            raise ModelError(f"body model {self.name!r}: parents are not SMPL's joint tree (joint {j} "
+                             f"{SMPL_JOINTS[j]!r} has parent {int(self.parents[j])}, SMPL's is "
+                             f"{int(SMPL_PARENTS[j])})")  # fmt: skip
         if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= V):
             raise ModelError(f"body model {self.name!r}: face index out of range")
         for nm in ("v_template", "shapedirs", "J_regressor", "weights", "kp_regressor", "posedirs"):
@@ -635,7 +641,7 @@ def _load_file(path: Path, head: bytes) -> BodyModel:
             if "kintree_table" in d or "f" in d:
                 from mocapd.fitting.smpl_io import smpl_arrays_to_model
 
-                return smpl_arrays_to_model(d, name=path.stem)
+                return smpl_arrays_to_model(d, name=path.stem, source=path)
     raise ModelError(f"{path}: neither a mocapd body model nor an SMPL model file")
 
 

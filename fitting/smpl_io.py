@@ -25,6 +25,7 @@ SMPL joints (their J_regressor rows applied to the skinned vertices).
 from __future__ import annotations
 
 import io
+import logging
 import pickle
 from pathlib import Path
 
@@ -33,6 +34,8 @@ import numpy as np
 from mocapd.daemon.errors import ModelError
 from mocapd.fitting.body_model import BodyModel, _dense
 from mocapd.fitting.types import HALPE_INDEX, N_BETAS, N_JOINTS, N_KP
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "SMPL_KEYPOINT_JOINTS",
@@ -44,6 +47,13 @@ __all__ = [
 ]
 
 SMPL_N_VERTICES = 6890
+# (vertices, joints) of the SMPL family's other models, to say what a refused file is
+_SMPL_FAMILY = {
+    (6890, 52): "an SMPL+H model (SMPL's body with 30 hand joints: 52 joints)",
+    (10475, 55): "an SMPL-X model (10475 vertices, 55 joints: body, jaw, eyes, hands)",
+    (778, 16): "a MANO hand model (778 vertices, 16 joints)",
+    (5023, 5): "a FLAME head model (5023 vertices, 5 joints)",
+}
 # Halpe keypoint -> SMPL vertex id (6890-vertex topology).
 SMPL_KEYPOINT_VERTICES = {
     "nose": 332, "l_eye": 2800, "r_eye": 6260, "l_ear": 583, "r_ear": 4071, "head": 411,
@@ -249,11 +259,12 @@ def read_smpl_pkl(path) -> dict:
 def load_smpl_pkl(path) -> BodyModel:
     """Load an official SMPL ``.pkl`` as a :class:`BodyModel` with the Halpe-26 regressor."""
     path = Path(path)
-    return smpl_arrays_to_model(read_smpl_pkl(path), name=path.stem)
+    return smpl_arrays_to_model(read_smpl_pkl(path), name=path.stem, source=path)
 
 
-def smpl_arrays_to_model(d: dict, name: str = "smpl") -> BodyModel:
-    """Build a BodyModel from SMPL-layout arrays (npz or unpickled pkl)."""
+def smpl_arrays_to_model(d: dict, name: str = "smpl", source=None) -> BodyModel:
+    """Build a BodyModel from SMPL-layout arrays (npz or unpickled pkl); ``source``: the file
+    they come from, for the warnings (a missing ``posedirs``)."""
     missing = [k for k in ("v_template", "shapedirs", "J_regressor", "weights") if k not in d]
     if "kintree_table" not in d:
         missing.append("kintree_table")
@@ -274,10 +285,19 @@ def smpl_arrays_to_model(d: dict, name: str = "smpl") -> BodyModel:
         nj = J_reg.shape[0] if J_reg.ndim else 0
         what = (f"{nj} joints" if nj == kintree.shape[-1] else
                 f"J_regressor has {nj} joints, kintree_table has {kintree.shape[-1]} joints")  # fmt: skip
-        raise ModelError(f"{who}: {what}; only the 24-joint SMPL body is supported (not SMPL-H/SMPL-X)")
+        family = _SMPL_FAMILY.get((v.shape[0], nj)) if nj == kintree.shape[-1] else None
+        if family is not None:  # what the file is, and what to use instead
+            raise ModelError(f"{who}: this is {family}, not SMPL: only the 24-joint SMPL body is "
+                             "supported; use the SMPL model file of the same gender (SMPL_NEUTRAL / "
+                             "SMPL_MALE / SMPL_FEMALE .npz, or basicModel_*.pkl)")  # fmt: skip
+        raise ModelError(f"{who}: {what}; only the 24-joint SMPL body is supported (not SMPL+H, "
+                         "SMPL-X, MANO or FLAME)")  # fmt: skip
     if J_reg.shape[1] != v.shape[0]:
         raise ModelError(f"{who}: J_regressor must be ({N_JOINTS}, V) with V = {v.shape[0]} "
                          f"vertices of v_template, got {J_reg.shape}")  # fmt: skip
+    if not np.array_equal(kintree[1], np.arange(N_JOINTS)):  # (its first row is read by joint id)
+        raise ModelError(f"{who}: kintree_table's second row must be the joint ids 0..{N_JOINTS - 1} "
+                         f"in order, got {kintree[1].tolist()}")  # fmt: skip
     parents = kintree[0].copy()
     parents[(parents < 0) | (parents >= 2**31)] = -1  # root stored as 4294967295
     sd = _dense(d["shapedirs"], np.float64, "shapedirs", who)
@@ -285,6 +305,12 @@ def smpl_arrays_to_model(d: dict, name: str = "smpl") -> BodyModel:
         raise ModelError(f"{who}: shapedirs must be (V, 3, B), got {sd.shape}")
     sd = sd[..., :N_BETAS]
     pd = d.get("posedirs")
+    if pd is None or not np.any(pd):  # (BodyModel leaves all-zero posedirs out too)
+        # every official SMPL file has them: a converted or cut-down file's mesh then differs
+        # from SMPL's wherever a joint bends (the keypoints by up to ~1-2 cm)
+        log.warning("%s: %s posedirs: the body is skinned without SMPL's pose blend shapes (plain "
+                    "linear blend skinning), unlike the official SMPL model", source or who,
+                    "no" if pd is None else "all-zero")  # fmt: skip
     faces = _dense(d.get("f", d.get("faces")), np.int64, "f", who)
     meta = {}
     try:

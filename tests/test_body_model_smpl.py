@@ -360,3 +360,95 @@ def test_a_kintree_of_more_joints_than_the_regressor_is_named(tmp_path, smpl_arr
     np.savez(path, **dict(_without_posedirs(smpl_arrays), kintree_table=kt))
     with pytest.raises(ModelError, match=r"mixed\.npz: .*kintree_table has 52 joints.*24-joint SMPL body"):
         load_body_model(path)
+
+
+def _family(arrays, V_new, nj, parents, **extra):
+    """``arrays`` re-sized to another SMPL-family model's vertices and joints (the layout its
+    files have: kintree_table (2, nj), J_regressor (nj, V), weights (V, nj), extra keys)."""
+    rng = np.random.default_rng(5)
+    idx = np.arange(V_new) % V
+    w = rng.random((V_new, nj))
+    kt = np.stack([parents, np.arange(nj)]).astype(np.int64)
+    kt[0, 0] = 4294967295
+    return {"v_template": arrays["v_template"][idx], "shapedirs": arrays["shapedirs"][idx],
+            "posedirs": np.zeros((V_new, 3, 9 * (nj - 1))), "J_regressor": rng.random((nj, V_new)),
+            "weights": w / w.sum(1, keepdims=True), "kintree_table": kt,
+            "f": np.zeros((1, 3), np.uint32), **extra}  # fmt: skip
+
+
+def test_smpl_h_smpl_x_and_mano_files_are_named_as_such(tmp_path, smpl_arrays):
+    """An SMPL+H, SMPL-X, MANO or FLAME file given where SMPL is expected was refused as '52 joints;
+    ... (not SMPL-H/SMPL-X)' whatever it was (a MANO hand too): the message says what the file
+    is and which file to use."""
+    hands = [20, 22, 23, 20, 25, 26, 20, 28, 29, 20, 31, 32, 20, 34, 35]
+    smplh = np.r_[SMPL_PARENTS[:22], hands, np.array(hands) + 15 + (np.array(hands) < 22)]
+    smplx = np.r_[SMPL_PARENTS[:22], 15, 15, 15, np.where(smplh[22:] < 22, smplh[22:], smplh[22:] + 3)]
+    mano = np.array([-1, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14])
+    cases = {
+        "SMPLH_MALE.npz": (_family(smpl_arrays, V, 52, smplh, hands_componentsl=np.eye(45)),
+                           r"an SMPL\+H model .*52 joints\)"),
+        "SMPLX_NEUTRAL.npz": (_family(smpl_arrays, 10475, 55, smplx, lmk_faces_idx=np.zeros(51, int)),
+                              r"an SMPL-X model \(10475 vertices, 55 joints.*\)"),
+        "MANO_RIGHT.npz": (_family(smpl_arrays, 778, 16, mano, hands_components=np.eye(45)),
+                           r"a MANO hand model \(778 vertices, 16 joints\)"),
+        "FLAME2020.npz": (_family(smpl_arrays, 5023, 5, np.array([-1, 0, 1, 1, 1])),
+                          r"a FLAME head model \(5023 vertices, 5 joints\)"),
+    }  # fmt: skip
+    for name, (arrays, what) in cases.items():
+        path = tmp_path / name
+        np.savez(path, **arrays)
+        with pytest.raises(ModelError, match=rf"{name.replace('.', '[.]')}: .*this is {what}, not SMPL: "
+                                             r"only the 24-joint SMPL body .*SMPL_NEUTRAL"):
+            load_body_model(path)
+    pkl = tmp_path / "SMPLH_male.pkl"
+    _write_pkl(pkl, cases["SMPLH_MALE.npz"][0])
+    with pytest.raises(ModelError, match=r"SMPLH_male\.pkl: .*this is an SMPL\+H model"):
+        load_body_model(pkl)
+
+
+def test_a_24_joint_file_with_another_joint_tree_is_refused(tmp_path, smpl_arrays):
+    """24 joints but not SMPL's tree (a collar hung from spine2) or kintree's joint ids out of
+    order loaded: every fit and pose output then read joint j as SMPL's joint j. The mocapd
+    npz is checked the same way (BodyModel)."""
+    kt = smpl_arrays["kintree_table"].copy()
+    kt[0, 13] = 6
+    path = tmp_path / "SMPL_other_tree.npz"
+    np.savez(path, **dict(smpl_arrays, kintree_table=kt))
+    with pytest.raises(ModelError, match=r"SMPL_other_tree\.npz: .*parents are not SMPL's joint tree "
+                                         r"\(joint 13 'l_collar' has parent 6, SMPL's is 9\)"):
+        load_body_model(path)
+    kt = smpl_arrays["kintree_table"].copy()
+    kt[1, [3, 4]] = kt[1, [4, 3]]
+    np.savez(path, **dict(smpl_arrays, kintree_table=kt))
+    with pytest.raises(ModelError, match=r"kintree_table's second row must be the joint ids 0\.\.23"):
+        load_body_model(path)
+    toy = make_toy_body().to_arrays()
+    toy["parents"] = toy["parents"].copy()
+    toy["parents"][16] = 12
+    np.savez(tmp_path / "ours.npz", **toy)
+    with pytest.raises(ModelError, match=r"ours\.npz: .*joint 16 'l_shoulder' has parent 12"):
+        load_body_model(tmp_path / "ours.npz")
+
+
+def test_an_smpl_file_without_posedirs_is_said(tmp_path, smpl_arrays, caplog):
+    """An SMPL file without posedirs (or all zero) loaded as plain LBS without a word: a body
+    that bends unlike SMPL's. It still loads; the warning names the file."""
+    for name, arrays in (("SMPL_NOPOSE.npz", _without_posedirs(smpl_arrays)),
+                         ("SMPL_ZEROPOSE.npz", dict(smpl_arrays, posedirs=np.zeros((V, 3, 207)))),
+                         ("SMPL_FULL.npz", smpl_arrays)):  # fmt: skip
+        np.savez(tmp_path / name, **arrays)
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="mocapd.fitting.smpl_io"):
+            m = load_body_model(tmp_path / name)
+        said = [r.getMessage() for r in caplog.records if "posedirs" in r.getMessage()]
+        if name == "SMPL_FULL.npz":
+            assert m.posedirs is not None and not said
+        else:
+            assert m.posedirs is None and len(said) == 1 and name in said[0], said
+            assert "without SMPL's pose blend shapes" in said[0]
+    caplog.clear()
+    pkl = tmp_path / "basicModel_m_nopose.pkl"
+    _write_pkl(pkl, _without_posedirs(smpl_arrays))
+    with caplog.at_level("WARNING", logger="mocapd.fitting.smpl_io"):
+        load_body_model(pkl)
+    assert any("basicModel_m_nopose.pkl: no posedirs" in r.getMessage() for r in caplog.records)
