@@ -720,7 +720,7 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     base = Config(source=file)
     cams = _check_cameras(data, base, probs, check_files, own_cameras)
     model_path = _check_model_path(_valid(ModelConfig, data.get("model")), base, probs)
-    body = _check_body(_valid(FittingConfig, data.get("fitting")), base, probs)
+    body = _check_body(_valid(FittingConfig, data.get("fitting")), base, probs, check_files)
     if check_files:
         _check_rig(_valid(RigConfig, data.get("rig")), base, probs)
         _check_recording(_valid(RecordingConfig, data.get("recording")), base, probs)
@@ -762,11 +762,15 @@ def _check_model_path(m: ModelConfig | None, base: Config, probs: _Problems) -> 
     return str(q) if is_path else p
 
 
-def _check_body(f: FittingConfig | None, base: Config, probs: _Problems) -> str:
+def _check_body(f: FittingConfig | None, base: Config, probs: _Problems, check_files: bool = False) -> str:
     """``fitting.body`` (relative to the config file's folder) must exist: a missing body
-    model is refused at start-up, naming the key, not when the fitter starts. ``refine.body``
-    is checked when a refine job is to run (``mocapd refine status`` still shows the queue of
-    such a config). Returns the path to use."""
+    model is refused at start-up, naming the key, not when the fitter starts. With
+    ``check_files`` (``run``, its reload, ``check-config``) the file is loaded too, as the
+    pipeline loads it: a file that is no usable body model (an SMPL-X or MANO file, a truncated
+    one) is refused here, naming the key (check-config said "ok" and a reload tore the running
+    pipeline down before its start failed). ``refine.body`` is checked when a refine job is to
+    run (``mocapd refine status`` still shows the queue of such a config). Returns the path to
+    use."""
     if f is None or f.body == "open":
         return "open"
     fb = str(_resolve(base, f.body))
@@ -774,6 +778,13 @@ def _check_body(f: FittingConfig | None, base: Config, probs: _Problems) -> str:
         probs.add(("fitting", "body"), why)
     elif not Path(fb).is_file():
         probs.add(("fitting", "body"), f'body model file not found: {fb} ("open" = the shipped body)')
+    elif check_files:
+        from mocapd.fitting.body_model import load_body_model
+
+        try:
+            load_body_model(fb)
+        except ModelError as e:
+            probs.add(("fitting", "body"), str(e))
     return fb
 
 

@@ -124,6 +124,31 @@ def test_body_model_path_resolves_and_must_exist(tmp_path, monkeypatch):
     assert (line, key) == (3, "fitting.body") and str(tmp_path / "SMPL_NEUTRAL.npz") in msg
 
 
+def test_a_body_file_that_is_no_body_model_is_refused_where_files_are_checked(tmp_path):
+    """check-config (and run, its reload) said "ok" for a fitting.body that exists but is no
+    usable body model (a truncated npz, a MANO hand), which the pipeline's start then refused
+    (a reload had torn the running pipeline down first): the file is loaded as run loads it,
+    its problem named under fitting.body."""
+    import numpy as np
+
+    from mocapd.fitting.body_model import save_body_model
+    from mocapd.fitting.toy_body import make_toy_body
+
+    save_body_model(make_toy_body(), tmp_path / "toy.npz")
+    (tmp_path / "cut.npz").write_bytes((tmp_path / "toy.npz").read_bytes()[:5000])
+    a = make_toy_body().to_arrays()
+    np.savez(tmp_path / "tree.npz", **dict(a, parents=np.r_[a["parents"][:16], 12, a["parents"][17:]]))
+    ok = load_config(write(tmp_path, '[fitting]\nbody = "toy.npz"\n'), check_files=True, own_cameras=False)
+    assert ok.fitting.body == str(tmp_path / "toy.npz")
+    for name, what in (("cut.npz", "not a readable npz"), ("tree.npz", "parents are not SMPL's joint tree")):
+        text = f'[fitting]\nbody = "{name}"\n'
+        load_config(write(tmp_path, text), own_cameras=False)  # (not loaded where files are not checked)
+        with pytest.raises(ConfigError) as e:
+            load_config(write(tmp_path, text), check_files=True, own_cameras=False)
+        ((_f, line, key, msg),) = e.value.problems
+        assert (line, key) == (2, "fitting.body") and name in msg and what in msg, msg
+
+
 def test_model_path_resolves_and_must_have_a_spec(tmp_path, monkeypatch):
     """model.path: a shipped name stays a name; a path is relative to the config's folder;
     no spec found, or a spec whose network file is missing, is refused at load, naming
