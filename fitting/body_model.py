@@ -599,6 +599,8 @@ def load_body_model(name_or_path="open") -> BodyModel:
             raise ModelError(
                 f"open body model not found at {path}; build it with tools/build_open_body.py"
             )
+    elif not str(name_or_path).strip():  # (Path("") is the working directory: "Is a directory")
+        raise ModelError('body model: an empty path ("open" = the shipped body, else a file)')
     else:
         path = Path(name_or_path).expanduser()
     if not path.exists():

@@ -183,6 +183,14 @@ def test_load_errors(tmp_path):
         load_body_model(obj)
 
 
+@pytest.mark.parametrize("empty", ["", "  "])
+def test_an_empty_body_path_is_named_as_such(empty):
+    """``--body ""`` (an unset variable in a script) was the working directory: ".: cannot read
+    the body model file ([Errno 21] Is a directory: '.')"."""
+    with pytest.raises(ModelError, match=r'body model: an empty path \("open" = the shipped body'):
+        load_body_model(empty)
+
+
 def test_corrupt_and_incomplete_files(tmp_path, toy):
     """A truncated npz and a body npz without kp_regressor: ModelError naming the file (and
     the array), not zipfile's BadZipFile or a KeyError."""
