@@ -244,6 +244,23 @@ def test_vmc_to_an_ipv6_receiver_and_an_unknown_host():
         server.server_close()
 
 
+def test_vmc_to_a_broadcast_address():
+    """host = the LAN's broadcast address (every receiver on it): refused with EACCES per
+    pose before (no SO_BROADCAST). Here loopback's, 127.255.255.255, to a receiver on any
+    address."""
+    server, got = _osc_server("0.0.0.0")
+    (s,) = build_sinks([OutputConfig(kind="vmc", host="127.255.255.255", udp_port=server.server_address[1])])
+    s.start()
+    try:
+        s.submit(make_pose())
+        assert wait_for(lambda: "/VMC/Ext/T" in got), s.stats()
+        assert s.stats()["send_errors"] == 0
+    finally:
+        s.stop(1.0)
+        server.shutdown()
+        server.server_close()
+
+
 def test_vmc_unresolvable_host_is_a_retried_open_error_naming_it(monkeypatch):
     def getaddrinfo(host, *a, **kw):
         raise socket.gaierror(socket.EAI_NONAME, "Name or service not known")

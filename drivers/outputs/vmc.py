@@ -92,6 +92,15 @@ def build_bundle(pose, t_s: float, bones=None) -> bytes:
     return b.build().dgram
 
 
+def _udp_socket(family: int) -> socket.socket:
+    """A UDP socket that may also send to a broadcast address (a LAN's x.y.z.255, for every
+    receiver on it): without SO_BROADCAST the kernel refuses those with EACCES."""
+    sock = socket.socket(family, socket.SOCK_DGRAM)
+    if family == socket.AF_INET:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+    return sock
+
+
 class VmcSink(EventSink):
     """Sends one VMC bundle per pose to ``host:udp_port`` (default 127.0.0.1:39539)."""
 
@@ -132,7 +141,7 @@ class VmcSink(EventSink):
         except ImportError as e:
             raise DeviceNotAvailable("python-osc is not installed") from e
         family, self._dest = self._resolve()
-        self.sock = socket.socket(family, socket.SOCK_DGRAM)
+        self.sock = _udp_socket(family)
 
     def _refresh_address(self) -> None:
         """The name looked up again (RESOLVE_EVERY_S); a new address of another family reopens
@@ -147,7 +156,7 @@ class VmcSink(EventSink):
             log.info("vmc %s:%d: now at %s", *self.addr, dest[0])
             if family != self.sock.family:
                 self.sock.close()
-                self.sock = socket.socket(family, socket.SOCK_DGRAM)
+                self.sock = _udp_socket(family)
             self._dest = dest
 
     def _handle(self, pose) -> None:
