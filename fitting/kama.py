@@ -26,7 +26,7 @@ between the articulated model's keypoints and the observed ones.
 
 The correspondence table (keypoints → SMPL joints, :data:`ONE_CHILD`,
 :data:`KABSCH`, :data:`SPLIT`, :data:`ZERO`) is documented in
-docs/architecture.md. Joints the 26 keypoints cannot see (spine split, wrists,
+docs/fitting.md. Joints the 26 keypoints cannot see (spine split, wrists,
 hands, toes) are left at zero or shared equally (the minimum-norm choice,
 the same one the refinement's pull-to-rest prior makes).
 
