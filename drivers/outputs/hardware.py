@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import logging
 import math
+import os
+import select
 import struct
 import time
 from collections.abc import Sequence
@@ -49,6 +51,7 @@ class SerialLink:
     def __init__(self, url: str, baudrate: int, write_timeout: float = 0.05) -> None:
         self.url, self.baudrate, self.write_timeout = url, int(baudrate), write_timeout
         self.serial = None
+        self._fd: int | None = None  # a plain POSIX port's descriptor, written by _write_fd
         self.bytes_sent = 0
         # pyserial's loop:// hands every byte written back: a wire with no device on it to answer
         self.loopback = url.startswith("loop://")
@@ -68,16 +71,22 @@ class SerialLink:
             if "exclusively lock" in why:
                 why = "in use by another process (a second mocapd?): " + why
             raise DeviceNotAvailable(f"serial port {self.url}: {why}") from e
+        self._fd = self.serial.fileno() if _plain_posix_port(self.serial) else None
 
     @property
     def is_open(self) -> bool:
         return self.serial is not None and self.serial.is_open
 
     def write(self, data: bytes) -> None:
+        """Send ``data``, all of it. A POSIX port is written here (:meth:`_write_fd`): pyserial's
+        ``write`` raises its write timeout when the timeout has run out by its check after the
+        bytes went into the kernel's buffer (a process descheduled in between, on a loaded
+        host), so a write that completed was a fault; other ports (``loop://``, ``spy://``,
+        ``socket://``) use pyserial's."""
         if not self.is_open:
             raise DeviceIOError(f"serial port {self.url} is not open")
         try:
-            n = self.serial.write(data)
+            n = self.serial.write(data) if self._fd is None else self._write_fd(data)
             if n != len(data):
                 raise DeviceIOError(f"serial port {self.url}: short write {n}/{len(data)}")
         except DeviceIOError:
@@ -85,6 +94,36 @@ class SerialLink:
         except Exception as e:  # SerialException, OSError, loop:// queue.Full: all mean "port gone/stuck"
             raise DeviceIOError(f"serial port {self.url}: write failed: {e!r}") from e
         self.bytes_sent += len(data)
+
+    def _write_fd(self, data: bytes) -> int:
+        """Non-blocking ``os.write`` of ``data`` to the port's descriptor (one call while the
+        kernel's buffer has room: every tick). Only when the buffer cannot take it all does the
+        write wait for room, with select, for ``write_timeout`` counted from then; a port that
+        still cannot take the rest when tried again after that (a USB adapter that stopped
+        draining: out_waiting stays full) is a device fault. The timeout is only ever checked
+        after a write attempt that left bytes over, so a write that completed never counts as
+        one, however late the process ran."""
+        from serial.serialutil import Timeout
+
+        view, timeout = memoryview(data), None
+        while True:
+            try:
+                view = view[os.write(self._fd, view):]
+            except (BlockingIOError, InterruptedError):  # buffer full (O_NONBLOCK), or a signal
+                pass
+            if not view:
+                return len(data)
+            if timeout is None:
+                timeout = Timeout(self.write_timeout)
+            elif timeout.expired():
+                try:
+                    queued = f"{self.serial.out_waiting} bytes"
+                except Exception:  # noqa: BLE001 - only for the message
+                    queued = "unknown"
+                raise DeviceIOError(f"serial port {self.url}: stuck: {len(data) - len(view)} of {len(data)} bytes "
+                                    f"written in {self.write_timeout * 1000:.0f} ms (out_waiting {queued}; "
+                                    "the adapter does not drain)")
+            select.select([], [self._fd], [], timeout.time_left())
 
     def read_available(self) -> bytes:
         """What the port received so far (never blocks)."""
@@ -112,12 +151,22 @@ class SerialLink:
         return buf
 
     def close(self) -> None:
-        s, self.serial = self.serial, None
+        s, self.serial, self._fd = self.serial, None, None
         if s is not None:
             try:
                 s.close()
             except Exception:  # closing a port that vanished must not raise
                 pass
+
+
+def _plain_posix_port(port) -> bool:
+    """A pyserial POSIX tty whose ``write`` is pyserial's own (not a URL handler's such as
+    spy://, which logs the bytes it writes)."""
+    try:
+        from serial.serialposix import Serial
+    except ImportError:  # not a POSIX platform
+        return False
+    return isinstance(port, Serial) and type(port).write is Serial.write
 
 
 class CanLink:

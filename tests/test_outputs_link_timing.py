@@ -1,0 +1,86 @@
+"""Timing on a loaded host (a busy Raspberry Pi): a process descheduled at the wrong moment
+must not turn a write that went out, or a reply that came, into a device fault; a port that
+really is stuck still is one, within a bounded time.
+
+Delays are simulated, not waited for: a clock that jumps (as a descheduled process sees it)
+is put in place of the one the code under test reads."""
+
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mocapd.daemon.errors import DeviceIOError
+from mocapd.drivers.outputs.hardware import SerialLink
+
+sys.path.insert(0, str(Path(__file__).parent))
+from outputs_common import make_pose  # noqa: E402
+
+needs_pty = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs a pseudo-terminal")
+BENT = make_pose(np.full((24, 3), 0.3))
+
+
+class LateClock:
+    """``time.monotonic`` as a process sees it that is descheduled between any two readings:
+    ``step`` seconds later at each one."""
+
+    def __init__(self, step=0.1):
+        self.t, self.step = time.monotonic(), step
+
+    def __call__(self):
+        self.t += self.step
+        return self.t
+
+
+@needs_pty
+def test_a_serial_write_that_went_out_is_no_fault_however_late_the_process_ran(monkeypatch):
+    """pyserial raises its write timeout when the timeout has run out at its check after the
+    bytes went into the kernel's buffer: every tick here (its clock 0.1 s later at each
+    reading, the write timeout 50 ms) was a device fault and a reconnect, though every
+    byte reached the Maestro."""
+    from serial.serialutil import Timeout
+    from test_outputs_resume import FakeMaestro, maestro_sink
+
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    s = maestro_sink(m.port)
+    try:
+        monkeypatch.setattr(Timeout, "TIME", LateClock())
+        for k in range(10):
+            s.submit(BENT)
+            s._tick(0.02 * k)
+        assert s.connected and s.errors == 0, s.last_error
+        assert s.sent == 10 and s.reconnects == 1
+        end = time.monotonic() + 2.0
+        while len(m.targets) < 20 and time.monotonic() < end:
+            time.sleep(0.005)
+        assert len(m.targets) == 20  # 2 channels x 10 ticks, all of them on the device
+    finally:
+        s.driver.close()
+        m.close()
+
+
+@needs_pty
+@pytest.mark.parametrize("late", [False, True], ids=["on-time", "descheduled"])
+def test_a_port_that_stops_draining_is_a_fault_within_the_write_timeout(monkeypatch, late):
+    """Nobody reads the pseudo-terminal (a USB adapter that stopped draining): once its buffer
+    is full a write waits at most the write timeout for room, then is a device fault naming
+    the port as stuck; never a write that blocks the sink (or, descheduled, spins) for ever."""
+    from serial.serialutil import Timeout
+
+    master, slave = os.openpty()
+    link = SerialLink(os.ttyname(slave), 115200)
+    try:
+        link.open()
+        if late:
+            monkeypatch.setattr(Timeout, "TIME", LateClock())
+        with pytest.raises(DeviceIOError, match="stuck: .* bytes written in 50 ms"):
+            for _ in range(10_000):  # far more than the pty's buffer holds
+                link.write(bytes(1000))
+        assert link.bytes_sent < 10_000 * 1000
+    finally:
+        link.close()
+        os.close(master)
+        os.close(slave)
