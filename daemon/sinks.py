@@ -304,11 +304,15 @@ class HardwareSink(Sink):
         start = self.last_command
         try:
             self.driver.open()
-            if self.latch.tripped:  # never power actuators up under a latched e-stop
-                self.driver.safe_off()
-            else:
+            if not self.latch.tripped:  # never power actuators up under a latched e-stop
                 self.driver.enable()
                 start = self._start_point(self.last_command)
+            # read again after the enable and the read-back: an e-stop that landed during them
+            # gets its safe-off now, before the connection counts as made (it went out at the
+            # next tick, or never: the latch read below said the off had been applied)
+            off = self.latch.tripped
+            if off:
+                self.driver.safe_off()
         except (DeviceError, OSError) as e:
             self._error(e)
             self.driver.close()
@@ -337,7 +341,7 @@ class HardwareSink(Sink):
         # and then faults at once is retried ever more slowly
         self.connected, self._connected_at = True, now
         self.reconnects += 1
-        self._off_applied = self.latch.tripped
+        self._off_applied = off  # what was sent; a trip after it: the next step's safe-off
         # from where the actuators are, read from the device where it reports positions
         # (_start_point), ramped; else the first connection from neutral, a reconnect from the
         # last command sent, which the device holds (or, power-cycled, goes back to at its first

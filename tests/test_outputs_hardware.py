@@ -564,6 +564,43 @@ def test_reconnect_under_estop_keeps_torque_off():
     s.driver.close()
 
 
+@pytest.mark.parametrize("during", ["enable", "read-back"])
+def test_an_estop_during_the_connect_sends_the_safe_off_in_that_connect(during):
+    """The e-stop lands while the sink connects: inside the enable (the servos have just taken
+    Torque Enable = 1) or the position read after it. The torque-off goes out before the
+    connect returns, once (the connect read the latch again only when it was done, and took
+    it as the off applied: the servos stayed enabled under the latched e-stop)."""
+    from mocapd.drivers.outputs import dynamixel
+
+    s = hw_sink("dynamixel", 2, baudrate=1_000_000)
+    link, drv = s.driver.link, s.driver
+    torque_on = dynamixel.sync_torque([1, 2], True, 64)
+
+    def write(data, _write=link.write):  # the device takes the enable, then the button is pressed
+        _write(data)
+        if during == "enable" and data == torque_on:
+            s.latch.trip("button")
+
+    def read_positions(_read=drv.read_positions):
+        got = _read()
+        s.latch.trip("button")
+        return got
+
+    link.write = write
+    drv.read_positions = read_positions
+    s._connect(0.0)
+    assert s.connected
+    pkts = split_dxl(drain(s))
+    assert [p[2][:2] for p in pkts] == [bytes([112, 0]), bytes([64, 0]), bytes([64, 0])]
+    assert list(pkts[1][2][4:]) == [1, 1, 2, 1] and list(pkts[2][2][4:]) == [1, 0, 2, 0]  # on, then off at once
+    for k in range(1, 4):  # latched: nothing more, no second off
+        s.submit(make_pose(np.full((24, 3), 0.3)))
+        s._tick(0.01 * k)
+        assert drain(s) == b""
+    assert s.stats()["estop"] is True
+    s.driver.close()
+
+
 def test_dbc_channel_limits_must_fit_the_signal(tmp_path):
     from mocapd.daemon.config import ChannelConfig
     from mocapd.daemon.errors import ConfigError
