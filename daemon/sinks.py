@@ -373,11 +373,20 @@ class HardwareSink(Sink):
             if ok[k] and r is not None and not r[0] <= pos[k] <= r[1]:
                 ok[k] = False
         self.positions_read = int(ok.sum())
-        if not ok.all():
+        # a channel the device itself reports limp (a Maestro putting out no pulses: after the
+        # safe-off, so after every e-stop clear, or at its start-up) has no position to give:
+        # expected, so info; any other reading that cannot be used is a warning
+        limp = np.asarray(getattr(self.driver, "limp", ()), dtype=bool)
+        limp = ~ok & ~np.isfinite(pos) & (limp if limp.shape == pos.shape else False)
+        fell_back = "neutral" if fallback is None else "last command"
+        if limp.any():
+            log.info("output %s: %s limp (no pulses, after the safe-off or at start-up): starting from the %s there",
+                     self.name, ", ".join(names[k] for k in np.flatnonzero(limp)), fell_back)  # fmt: skip
+        if (~ok & ~limp).any():
             bad = ", ".join(f"{names[k]} ({'no reading' if not np.isfinite(pos[k]) else f'{pos[k]:g}'})"
-                            for k in np.flatnonzero(~ok))
+                            for k in np.flatnonzero(~ok & ~limp))
             log.warning("output %s: no valid position from %s: starting from the %s there", self.name, bad,
-                        "neutral" if fallback is None else "last command")  # fmt: skip
+                        fell_back)  # fmt: skip
         out = np.where(ok, pos, base)
         lo, hi = self.retarget.lo, self.retarget.hi
         beyond = ok & ((out < lo) | (out > hi))

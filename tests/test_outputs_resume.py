@@ -210,14 +210,51 @@ def test_a_maestro_starts_from_the_pulse_it_puts_out():
 @pytest.mark.parametrize("reply", [lambda ch, out: b"\x00\x00",  # pulses off: no position
                                    lambda ch, out: out[:1]],  # one byte of two: partial
                          ids=["pulses-off", "partial"])
-def test_a_maestro_without_a_position_starts_from_neutral(reply):
+def test_a_maestro_without_a_position_starts_from_neutral(reply, request, caplog):
+    """Pulses off is the Maestro's own report that the channel is limp (its start-up, the
+    safe-off): expected, said at info; a partial reply is a reading gone wrong: a warning."""
     m = FakeMaestro({1: 1200.0, 2: 1800.0})
     m.reply = reply
     s = maestro_sink(m.port)
     try:
-        s._tick(0.0)
+        with caplog.at_level(logging.INFO):
+            s._tick(0.0)
         assert first_targets(m) == {1: 1500.0, 2: 1500.0}
         assert s.stats()["positions_read"] == 0
+        warned = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+        if request.node.callspec.id == "pulses-off":
+            assert warned == [] and "ch0, ch1 limp (no pulses" in caplog.text
+        else:
+            assert warned == ["output maestro: no valid position from ch0 (no reading), ch1 (no reading): "
+                              "starting from the neutral there"]
+    finally:
+        s.driver.close()
+        m.close()
+
+
+@needs_pty
+def test_a_maestro_limp_after_the_estop_is_no_warning_at_the_clear(caplog):
+    """After the safe-off (targets 0) the Maestro reports 0, no pulses, at the clear's read:
+    that is what the e-stop did, said at info, not a warning at every clear."""
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    s = maestro_sink(m.port)
+    try:
+        t = 0.0
+        for _ in range(5):
+            s.submit(BENT)
+            s._tick(t)
+            t += 0.02
+        s.latch.trip("test")
+        s._tick(t)
+        assert wait_for(lambda: m.q == {1: 0, 2: 0})  # the safe-off reached it: no pulses
+        caplog.clear()
+        with caplog.at_level(logging.INFO):
+            s.latch.clear()
+            s.submit(BENT)
+            s._tick(t + 0.02)
+        assert s.connected and s.stats()["estop"] is False and s.stats()["positions_read"] == 0
+        assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING] == []
+        assert "output maestro: ch0, ch1 limp (no pulses, after the safe-off or at start-up)" in caplog.text
     finally:
         s.driver.close()
         m.close()

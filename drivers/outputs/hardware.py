@@ -288,6 +288,10 @@ class Driver:
         self.index = np.array([c.index for c in self.channels], dtype=np.int64)
         self.baudrate = int(cfg.baudrate or DEFAULT_BAUD[cfg.kind])
         self.link = self._make_link()
+        # channels the last read_positions found limp by the device's own report (a Maestro's 0:
+        # no pulses, after the safe-off or at its start-up): NaN there, an expected state, not a
+        # reading gone wrong
+        self.limp = np.zeros(len(self.channels), dtype=bool)
 
     def validate(self) -> None:
         """Encode min, neutral and max once: limits the wire cannot carry (or would not take as a
@@ -334,8 +338,9 @@ class Driver:
     def read_positions(self) -> np.ndarray | None:
         """Where the actuators are, in command units (C,), read from the device after
         :meth:`enable`: NaN for a channel that gave no reading it can vouch for (no reply, a
-        partial or corrupt one, "no position"); None for a kind that cannot report positions.
-        The sink validates the values and resumes from them (else from its last command)."""
+        partial or corrupt one, "no position": then flagged in :attr:`limp`); None for a kind
+        that cannot report positions. The sink validates the values and resumes from them (else
+        from its last command)."""
         return None
 
     def poll_status(self, now: float) -> None:
@@ -394,9 +399,11 @@ class MaestroDriver(Driver):
         wait = 1.5 * (len(ask) + n) * 10 / self.baudrate + REPLY_LATENCY_S
         reply = self.link.query(ask, wait, lambda b: len(b) >= n)
         out = np.full(len(self.index), np.nan)
+        self.limp = np.zeros(len(self.index), dtype=bool)
         if len(reply) == n:
             q = np.frombuffer(reply, dtype="<u2").astype(np.float64)
             out = np.where(q > 0, q / 4.0, np.nan)
+            self.limp = q == 0
         return out
 
     def safe_off(self):
