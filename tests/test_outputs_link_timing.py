@@ -9,6 +9,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -84,3 +85,80 @@ def test_a_port_that_stops_draining_is_a_fault_within_the_write_timeout(monkeypa
         link.close()
         os.close(master)
         os.close(slave)
+
+
+def _late_clock_in_hardware(monkeypatch, clock):
+    from mocapd.drivers.outputs import hardware
+
+    monkeypatch.setattr(hardware, "time", SimpleNamespace(monotonic=clock, sleep=time.sleep))
+
+
+@needs_pty
+def test_a_serial_reply_that_came_while_the_process_was_descheduled_is_read(monkeypatch):
+    """The Maestro answers Get Position while the sink's process is descheduled past the
+    reply wait: the port is read once more after the deadline, so the reply counts (nothing
+    was read: the channels had no position, and a Dynamixel's status read counted its servos
+    as silent, a device fault after three)."""
+    from test_outputs_resume import FakeMaestro, maestro_sink
+
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    s = maestro_sink(m.port)
+    t0 = time.monotonic()
+    calls = []
+
+    def descheduled():  # the first reading sets the deadline; the next one comes after the reply, 10 s late
+        calls.append(1)
+        if len(calls) == 1:
+            return t0
+        end = time.monotonic() + 2.0
+        while s.driver.link.serial.in_waiting < 4 and time.monotonic() < end:
+            time.sleep(0.001)
+        return t0 + 10.0
+
+    try:
+        _late_clock_in_hardware(monkeypatch, descheduled)
+        s.submit(BENT)
+        s._tick(0.0)
+        assert s.connected and s.stats()["positions_read"] == 2
+        monkeypatch.undo()
+        assert first_targets(m) == {1: 1200.0, 2: 1800.0}  # from where the servos are, not neutral
+    finally:
+        s.driver.close()
+        m.close()
+
+
+def first_targets(fake, n=2):
+    end = time.monotonic() + 2.0
+    while len(fake.targets) < n and time.monotonic() < end:
+        time.sleep(0.005)
+    return dict(fake.targets[:n])
+
+
+def test_can_replies_that_came_while_the_process_was_descheduled_are_read(monkeypatch, request):
+    """CubeMars motors answer enter motor mode at once; the sink's process is descheduled
+    past the 50 ms wait before it reads: the frames waiting on the bus still count (none
+    was read, every motor had no position)."""
+    import can
+    from test_outputs_resume import can_sink
+
+    from mocapd.drivers.outputs import cubemars
+
+    chan = f"timing-{request.node.name}"
+    motors = can.Bus(chan, interface="virtual")
+    s = can_sink("cubemars", chan)
+    pos = {1: -1.0, 2: 1.2}
+
+    def enable(_enable=s.driver.enable):
+        _enable()
+        for i, p in pos.items():  # the motors' replies, on the bus before the read begins
+            motors.send(can.Message(arbitration_id=0, data=cubemars.pack_reply(i, p, 0.0, 0.0), is_extended_id=False))
+
+    s.driver.enable = enable
+    try:
+        _late_clock_in_hardware(monkeypatch, LateClock(1.0))
+        s._tick(0.0)
+        assert s.connected and s.stats()["positions_read"] == 2
+        assert s.safety.output == pytest.approx([-1.0, 1.2], abs=1e-3)
+    finally:
+        s.driver.close()
+        motors.shutdown()

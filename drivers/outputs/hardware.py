@@ -145,10 +145,15 @@ class SerialLink:
         self.read_available()
         self.write(request)
         buf, deadline = b"", time.monotonic() + timeout
-        while not done(buf) and time.monotonic() < deadline:
+        while True:
+            # the port is read once more after the deadline: a process descheduled past it
+            # (a loaded host) still takes the reply that came meanwhile (it read nothing, and a
+            # device that had answered counted as silent: a Dynamixel's missed status read)
+            late = time.monotonic() >= deadline
             buf += self.read_available()
+            if done(buf) or late:
+                return buf
             time.sleep(0.0002)
-        return buf
 
     def close(self) -> None:
         s, self.serial, self._fd = self.serial, None, None
@@ -225,12 +230,14 @@ class CanLink:
     def receive_until(self, timeout: float, done) -> list:
         """The frames that arrive until ``done(frames)`` says enough or ``timeout`` seconds pass."""
         out, deadline = [], time.monotonic() + timeout
-        while not done(out) and time.monotonic() < deadline:
+        while True:
+            late = time.monotonic() >= deadline  # read once more after it (as SerialLink.query)
             got = self.receive()
             out += got
+            if done(out) or late:
+                return out
             if not got:
                 time.sleep(0.0005)
-        return out
 
     def close(self) -> None:
         b, self.bus = self.bus, None
