@@ -162,3 +162,67 @@ def test_can_replies_that_came_while_the_process_was_descheduled_are_read(monkey
     finally:
         s.driver.close()
         motors.shutdown()
+
+
+def _refusing_send(bus, refusals):
+    """The bus's send as SocketCAN's with its TX queue full: ENOBUFS for the first ``refusals``
+    frames' tries (None: for ever), then the real send."""
+    import errno
+
+    import can
+
+    left = [refusals]
+    real = bus.send
+
+    def send(msg, timeout=None):
+        if left[0] is None or left[0] > 0:
+            left[0] = None if left[0] is None else left[0] - 1
+            raise can.CanOperationError("Failed to transmit: No buffer space available", errno.ENOBUFS)
+        real(msg, timeout)
+
+    bus.send = send
+
+
+def test_a_full_can_tx_queue_that_drains_is_no_fault(request):
+    """A tick's burst of frames finds the TX queue full (ENOBUFS) a few times: the frame waits
+    for room and goes out; no fault, no reconnect (each refusal was a device fault)."""
+    import can
+    from test_outputs_resume import can_sink
+
+    chan = f"timing-{request.node.name}"
+    rx = can.Bus(chan, interface="virtual")
+    s = can_sink("odrive", chan, heartbeat_timeout_s=0)
+    try:
+        s._tick(0.0)
+        assert s.connected
+        while rx.recv(0) is not None:
+            pass
+        _refusing_send(s.driver.link.bus, 3)
+        s.submit(BENT)
+        s._tick(0.02)
+        assert s.connected and s.errors == 0, s.last_error
+        got = [rx.recv(1.0) for _ in range(2)]
+        assert sorted(m.arbitration_id for m in got) == [0x02C, 0x04C]  # Set_Input_Pos to nodes 1 and 2
+    finally:
+        s.driver.close()
+        rx.shutdown()
+
+
+def test_a_can_tx_queue_that_stays_full_is_a_fault_within_the_send_timeout(monkeypatch, request):
+    """Nothing drains the queue (no node ACKs, bus-off): after 50 ms of refusals (here a clock
+    0.1 s later at each reading) the send is a device fault: reported, the link reconnected."""
+    from test_outputs_resume import can_sink
+
+    chan = f"timing-{request.node.name}"
+    s = can_sink("odrive", chan, heartbeat_timeout_s=0)
+    try:
+        s._tick(0.0)
+        assert s.connected
+        _refusing_send(s.driver.link.bus, None)
+        _late_clock_in_hardware(monkeypatch, LateClock())
+        s.submit(BENT)
+        s._tick(0.02)
+        assert not s.connected and s.errors == 1
+        assert "TX queue full for 50 ms" in s.last_error
+    finally:
+        s.driver.close()

@@ -22,6 +22,7 @@ which passes every command through :mod:`mocapd.drivers.outputs.safety` and
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import os
@@ -206,10 +207,28 @@ class CanLink:
                               dlc=remote_dlc)
         else:
             msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended)
-        try:
-            self.bus.send(msg, timeout=0.05)
-        except (can.CanError, OSError, ValueError) as e:
-            raise DeviceIOError(f"CAN {self.channel}: send failed: {e}") from e
+        deadline = None
+        while True:
+            try:
+                self.bus.send(msg, timeout=SEND_TIMEOUT_S)
+                break
+            except can.CanOperationError as e:
+                # ENOBUFS: the interface's TX queue is full (SocketCAN's txqueuelen, 10 frames by
+                # default: one tick's burst to a dozen nodes, or a slow SPI controller on a busy
+                # Pi). It drains at the bus rate: tried again until SEND_TIMEOUT_S after the first
+                # refusal, and once more after that, before it counts as a fault (a bus nothing
+                # ACKs, bus-off: the queue stays full)
+                if getattr(e, "error_code", None) != errno.ENOBUFS:
+                    raise DeviceIOError(f"CAN {self.channel}: send failed: {e}") from e
+                now = time.monotonic()
+                if deadline is None:
+                    deadline = now + SEND_TIMEOUT_S
+                elif now >= deadline:
+                    raise DeviceIOError(f"CAN {self.channel}: send failed: TX queue full for "
+                                        f"{SEND_TIMEOUT_S * 1000:.0f} ms ({e})") from e
+                time.sleep(0.0005)
+            except (can.CanError, OSError, ValueError) as e:
+                raise DeviceIOError(f"CAN {self.channel}: send failed: {e}") from e
         self.frames_sent += 1
         self.bytes_sent += len(data)
 
@@ -437,6 +456,8 @@ class Ssc32Driver(Driver):
 REPLY_LATENCY_S = 0.02
 # how long a CAN device has to answer a position read at (re)connect
 CAN_REPLY_WAIT_S = 0.05
+# how long a CAN frame may wait for room in the interface's TX queue before it is a fault
+SEND_TIMEOUT_S = 0.05
 
 # Dynamixel X series factory Return Delay Time (register 9 = 250, 2 us units): a servo answers
 # this long after the instruction packet ends
