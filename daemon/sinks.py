@@ -304,11 +304,15 @@ class HardwareSink(Sink):
         start = self.last_command
         try:
             self.driver.open()
-            if self.latch.tripped:  # never power actuators up under a latched e-stop
-                self.driver.safe_off()
-            else:
+            if not self.latch.tripped:  # never power actuators up under a latched e-stop
                 self.driver.enable()
                 start = self._start_point(self.last_command)
+            # read again after the enable and the read-back: an e-stop that landed during them
+            # gets its safe-off now, before the connection counts as made (it went out at the
+            # next tick, or never: the latch read below said the off had been applied)
+            off = self.latch.tripped
+            if off:
+                self.driver.safe_off()
         except (DeviceError, OSError) as e:
             self._error(e)
             self.driver.close()
@@ -337,7 +341,7 @@ class HardwareSink(Sink):
         # and then faults at once is retried ever more slowly
         self.connected, self._connected_at = True, now
         self.reconnects += 1
-        self._off_applied = self.latch.tripped
+        self._off_applied = off  # what was sent; a trip after it: the next step's safe-off
         # from where the actuators are, read from the device where it reports positions
         # (_start_point), ramped; else the first connection from neutral, a reconnect from the
         # last command sent, which the device holds (or, power-cycled, goes back to at its first
@@ -369,11 +373,20 @@ class HardwareSink(Sink):
             if ok[k] and r is not None and not r[0] <= pos[k] <= r[1]:
                 ok[k] = False
         self.positions_read = int(ok.sum())
-        if not ok.all():
+        # a channel the device itself reports limp (a Maestro putting out no pulses: after the
+        # safe-off, so after every e-stop clear, or at its start-up) has no position to give:
+        # expected, so info; any other reading that cannot be used is a warning
+        limp = np.asarray(getattr(self.driver, "limp", ()), dtype=bool)
+        limp = ~ok & ~np.isfinite(pos) & (limp if limp.shape == pos.shape else False)
+        fell_back = "neutral" if fallback is None else "last command"
+        if limp.any():
+            log.info("output %s: %s limp (no pulses, after the safe-off or at start-up): starting from the %s there",
+                     self.name, ", ".join(names[k] for k in np.flatnonzero(limp)), fell_back)  # fmt: skip
+        if (~ok & ~limp).any():
             bad = ", ".join(f"{names[k]} ({'no reading' if not np.isfinite(pos[k]) else f'{pos[k]:g}'})"
-                            for k in np.flatnonzero(~ok))
+                            for k in np.flatnonzero(~ok & ~limp))
             log.warning("output %s: no valid position from %s: starting from the %s there", self.name, bad,
-                        "neutral" if fallback is None else "last command")  # fmt: skip
+                        fell_back)  # fmt: skip
         out = np.where(ok, pos, base)
         lo, hi = self.retarget.lo, self.retarget.hi
         beyond = ok & ((out < lo) | (out > hi))

@@ -22,8 +22,11 @@ which passes every command through :mod:`mocapd.drivers.outputs.safety` and
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
+import os
+import select
 import struct
 import time
 from collections.abc import Sequence
@@ -49,6 +52,7 @@ class SerialLink:
     def __init__(self, url: str, baudrate: int, write_timeout: float = 0.05) -> None:
         self.url, self.baudrate, self.write_timeout = url, int(baudrate), write_timeout
         self.serial = None
+        self._fd: int | None = None  # a plain POSIX port's descriptor, written by _write_fd
         self.bytes_sent = 0
         # pyserial's loop:// hands every byte written back: a wire with no device on it to answer
         self.loopback = url.startswith("loop://")
@@ -68,16 +72,22 @@ class SerialLink:
             if "exclusively lock" in why:
                 why = "in use by another process (a second mocapd?): " + why
             raise DeviceNotAvailable(f"serial port {self.url}: {why}") from e
+        self._fd = self.serial.fileno() if _plain_posix_port(self.serial) else None
 
     @property
     def is_open(self) -> bool:
         return self.serial is not None and self.serial.is_open
 
     def write(self, data: bytes) -> None:
+        """Send ``data``, all of it. A POSIX port is written here (:meth:`_write_fd`): pyserial's
+        ``write`` raises its write timeout when the timeout has run out by its check after the
+        bytes went into the kernel's buffer (a process descheduled in between, on a loaded
+        host), so a write that completed was a fault; other ports (``loop://``, ``spy://``,
+        ``socket://``) use pyserial's."""
         if not self.is_open:
             raise DeviceIOError(f"serial port {self.url} is not open")
         try:
-            n = self.serial.write(data)
+            n = self.serial.write(data) if self._fd is None else self._write_fd(data)
             if n != len(data):
                 raise DeviceIOError(f"serial port {self.url}: short write {n}/{len(data)}")
         except DeviceIOError:
@@ -85,6 +95,36 @@ class SerialLink:
         except Exception as e:  # SerialException, OSError, loop:// queue.Full: all mean "port gone/stuck"
             raise DeviceIOError(f"serial port {self.url}: write failed: {e!r}") from e
         self.bytes_sent += len(data)
+
+    def _write_fd(self, data: bytes) -> int:
+        """Non-blocking ``os.write`` of ``data`` to the port's descriptor (one call while the
+        kernel's buffer has room: every tick). Only when the buffer cannot take it all does the
+        write wait for room, with select, for ``write_timeout`` counted from then; a port that
+        still cannot take the rest when tried again after that (a USB adapter that stopped
+        draining: out_waiting stays full) is a device fault. The timeout is only ever checked
+        after a write attempt that left bytes over, so a write that completed never counts as
+        one, however late the process ran."""
+        from serial.serialutil import Timeout
+
+        view, timeout = memoryview(data), None
+        while True:
+            try:
+                view = view[os.write(self._fd, view):]
+            except (BlockingIOError, InterruptedError):  # buffer full (O_NONBLOCK), or a signal
+                pass
+            if not view:
+                return len(data)
+            if timeout is None:
+                timeout = Timeout(self.write_timeout)
+            elif timeout.expired():
+                try:
+                    queued = f"{self.serial.out_waiting} bytes"
+                except Exception:  # noqa: BLE001 - only for the message
+                    queued = "unknown"
+                raise DeviceIOError(f"serial port {self.url}: stuck: {len(data) - len(view)} of {len(data)} bytes "
+                                    f"written in {self.write_timeout * 1000:.0f} ms (out_waiting {queued}; "
+                                    "the adapter does not drain)")
+            select.select([], [self._fd], [], timeout.time_left())
 
     def read_available(self) -> bytes:
         """What the port received so far (never blocks)."""
@@ -106,18 +146,33 @@ class SerialLink:
         self.read_available()
         self.write(request)
         buf, deadline = b"", time.monotonic() + timeout
-        while not done(buf) and time.monotonic() < deadline:
+        while True:
+            # the port is read once more after the deadline: a process descheduled past it
+            # (a loaded host) still takes the reply that came meanwhile (it read nothing, and a
+            # device that had answered counted as silent: a Dynamixel's missed status read)
+            late = time.monotonic() >= deadline
             buf += self.read_available()
+            if done(buf) or late:
+                return buf
             time.sleep(0.0002)
-        return buf
 
     def close(self) -> None:
-        s, self.serial = self.serial, None
+        s, self.serial, self._fd = self.serial, None, None
         if s is not None:
             try:
                 s.close()
             except Exception:  # closing a port that vanished must not raise
                 pass
+
+
+def _plain_posix_port(port) -> bool:
+    """A pyserial POSIX tty whose ``write`` is pyserial's own (not a URL handler's such as
+    spy://, which logs the bytes it writes)."""
+    try:
+        from serial.serialposix import Serial
+    except ImportError:  # not a POSIX platform
+        return False
+    return isinstance(port, Serial) and type(port).write is Serial.write
 
 
 class CanLink:
@@ -152,10 +207,28 @@ class CanLink:
                               dlc=remote_dlc)
         else:
             msg = can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=extended)
-        try:
-            self.bus.send(msg, timeout=0.05)
-        except (can.CanError, OSError, ValueError) as e:
-            raise DeviceIOError(f"CAN {self.channel}: send failed: {e}") from e
+        deadline = None
+        while True:
+            try:
+                self.bus.send(msg, timeout=SEND_TIMEOUT_S)
+                break
+            except can.CanOperationError as e:
+                # ENOBUFS: the interface's TX queue is full (SocketCAN's txqueuelen, 10 frames by
+                # default: one tick's burst to a dozen nodes, or a slow SPI controller on a busy
+                # Pi). It drains at the bus rate: tried again until SEND_TIMEOUT_S after the first
+                # refusal, and once more after that, before it counts as a fault (a bus nothing
+                # ACKs, bus-off: the queue stays full)
+                if getattr(e, "error_code", None) != errno.ENOBUFS:
+                    raise DeviceIOError(f"CAN {self.channel}: send failed: {e}") from e
+                now = time.monotonic()
+                if deadline is None:
+                    deadline = now + SEND_TIMEOUT_S
+                elif now >= deadline:
+                    raise DeviceIOError(f"CAN {self.channel}: send failed: TX queue full for "
+                                        f"{SEND_TIMEOUT_S * 1000:.0f} ms ({e})") from e
+                time.sleep(0.0005)
+            except (can.CanError, OSError, ValueError) as e:
+                raise DeviceIOError(f"CAN {self.channel}: send failed: {e}") from e
         self.frames_sent += 1
         self.bytes_sent += len(data)
 
@@ -176,12 +249,14 @@ class CanLink:
     def receive_until(self, timeout: float, done) -> list:
         """The frames that arrive until ``done(frames)`` says enough or ``timeout`` seconds pass."""
         out, deadline = [], time.monotonic() + timeout
-        while not done(out) and time.monotonic() < deadline:
+        while True:
+            late = time.monotonic() >= deadline  # read once more after it (as SerialLink.query)
             got = self.receive()
             out += got
+            if done(out) or late:
+                return out
             if not got:
                 time.sleep(0.0005)
-        return out
 
     def close(self) -> None:
         b, self.bus = self.bus, None
@@ -239,6 +314,10 @@ class Driver:
         self.index = np.array([c.index for c in self.channels], dtype=np.int64)
         self.baudrate = int(cfg.baudrate or DEFAULT_BAUD[cfg.kind])
         self.link = self._make_link()
+        # channels the last read_positions found limp by the device's own report (a Maestro's 0:
+        # no pulses, after the safe-off or at its start-up): NaN there, an expected state, not a
+        # reading gone wrong
+        self.limp = np.zeros(len(self.channels), dtype=bool)
 
     def validate(self) -> None:
         """Encode min, neutral and max once: limits the wire cannot carry (or would not take as a
@@ -285,8 +364,9 @@ class Driver:
     def read_positions(self) -> np.ndarray | None:
         """Where the actuators are, in command units (C,), read from the device after
         :meth:`enable`: NaN for a channel that gave no reading it can vouch for (no reply, a
-        partial or corrupt one, "no position"); None for a kind that cannot report positions.
-        The sink validates the values and resumes from them (else from its last command)."""
+        partial or corrupt one, "no position": then flagged in :attr:`limp`); None for a kind
+        that cannot report positions. The sink validates the values and resumes from them (else
+        from its last command)."""
         return None
 
     def poll_status(self, now: float) -> None:
@@ -345,9 +425,11 @@ class MaestroDriver(Driver):
         wait = 1.5 * (len(ask) + n) * 10 / self.baudrate + REPLY_LATENCY_S
         reply = self.link.query(ask, wait, lambda b: len(b) >= n)
         out = np.full(len(self.index), np.nan)
+        self.limp = np.zeros(len(self.index), dtype=bool)
         if len(reply) == n:
             q = np.frombuffer(reply, dtype="<u2").astype(np.float64)
             out = np.where(q > 0, q / 4.0, np.nan)
+            self.limp = q == 0
         return out
 
     def safe_off(self):
@@ -374,6 +456,8 @@ class Ssc32Driver(Driver):
 REPLY_LATENCY_S = 0.02
 # how long a CAN device has to answer a position read at (re)connect
 CAN_REPLY_WAIT_S = 0.05
+# how long a CAN frame may wait for room in the interface's TX queue before it is a fault
+SEND_TIMEOUT_S = 0.05
 
 # Dynamixel X series factory Return Delay Time (register 9 = 250, 2 us units): a servo answers
 # this long after the instruction packet ends
