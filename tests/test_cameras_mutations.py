@@ -17,6 +17,7 @@ import contextlib
 import datetime
 import json
 import logging
+import struct
 import sys
 import time
 import types
@@ -881,6 +882,49 @@ def test_a_recording_read_late_in_real_time_skips_frames_undecoded_with_their_de
     for fr in (first, f, g):
         k = fr.meta["recorded_seq"]
         assert np.allclose(fr.depth_m, (1000 + 100 * k) / 1000), k
+
+
+def test_a_recording_sparser_than_its_period_plays_a_frame_a_slot_of_the_sparse_grid_every_pass(
+        tmp_path, monkeypatch):
+    """A recording whose frames are sparser than its period (mocapd's own live takes drop
+    frames), looped in real time while another source of its timeline keeps falling behind
+    (the timeline plays the sparse grid): only frames at an exact multiple of the grid were
+    played, each other skipped however early, so once the loop offset moved the frames off
+    the grid a pass played none (live: 93 frames on the first pass, ~4 on the second, the
+    camera down for ~30 s). Now the first frame of each slot of the grid is played: one a
+    slot, every pass, each when its time comes. On a virtual clock."""
+    from mocapd.drivers.cameras import files
+
+    c = VirtualClock()
+    fake_time = types.SimpleNamespace(monotonic=c.monotonic, sleep=c.sleep, monotonic_ns=c.monotonic_ns)
+    monkeypatch.setattr(cam_base, "time", fake_time)
+    monkeypatch.setattr(files, "time", fake_time)
+    period = 33_333_333
+    path = tmp_path / "r.mcap"
+    with _image_take(path, ("/A/image",), 0) as (w, ch):
+        for i in range(6):  # a 30 fps camera that recorded every other frame
+            t = 2 * i * period
+            w.add_message(ch["/A/image"], log_time=t, publish_time=t,
+                          data=json.dumps(_jpeg_payload(np.full((8, 8, 3), 20 * i, np.uint8), t, i)).encode())
+    data = path.read_bytes()
+    (summary_start,) = struct.unpack_from("<Q", data, len(data) - 8 - 20)  # the Footer's
+    path.write_bytes(data[:summary_start])  # cut off, as the live take: its period is fps's
+    tl = files.Timeline(epoch_ns=(epoch := c.monotonic_ns()))
+    got = []
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=True, loop=True,
+                                  fps=30)) as cam:  # fmt: skip
+        cam.join_timeline(tl)
+        for _ in range(18):
+            tl.fell_behind(False)  # the other source: the grid stays at SPARSE_STRIDE periods
+            f = cam.read(1.0)
+            assert f is not None and tl.stride(c.monotonic_ns()) == files.SPARSE_STRIDE == 2
+            assert f.timestamp_ns == c.monotonic_ns() == epoch + f.meta["pts_ns"]  # at its time
+            got.append((cam.loops, round(f.meta["pts_ns"] / period)))
+    # each pass 11 periods on (the last frame + a period); a pass's first frame shares the
+    # slot of two periods with the last one before it on odd passes: skipped there
+    assert got == [*((0, k) for k in range(0, 11, 2)), *((1, k) for k in range(13, 22, 2)),
+                   *((2, k) for k in range(22, 33, 2)), (3, 35)]  # fmt: skip
+    assert cam.late_skipped == 2 and cam.incomplete is not None
 
 
 def test_a_depth_message_that_does_not_decode_costs_the_depth_not_the_frame(tmp_path):

@@ -196,9 +196,14 @@ class _TimelineSource(CameraSource):
         (:meth:`Timeline.fell_behind`), every source of it delivers only the frames on one
         grid of :data:`SPARSE_STRIDE` periods (the next one it would deliver is a stride
         on): sources that dropped frames each on their own would leave a rig's frame grouper
-        with views of different instants, sets of one view each. The first frame is never
-        late: it sets the timeline's epoch, or (``sync_timelines``, whose epoch was set before
-        the first read) it is delivered at once and the frames after it catch up."""
+        with views of different instants, sets of one view each. A frame is on the grid when
+        it is the first of its slot (``stride`` periods of the timeline, from the epoch): a
+        regular file's every ``stride``-th frame, the same instants for each view of a take;
+        a file whose frames are sparser than its period (a recording that dropped frames)
+        still plays one a slot (only the frames at exact multiples of the grid starved it,
+        the more so after a loop offset moved its frames off the grid). The first frame is
+        never late: it sets the timeline's epoch, or (``sync_timelines``, whose epoch was set
+        before the first read) it is delivered at once and the frames after it catch up."""
         tl = self._timeline
         if not self.cfg.realtime or tl is None or not self._started:
             return False
@@ -206,7 +211,12 @@ class _TimelineSource(CameraSource):
         pts = pts_ns + self._loop_offset_ns
         period = self._frame_period_ns()
         stride = tl.stride(now)
-        if round(pts / period) % stride:
+        # on the sparse grid, the first frame of each slot (stride periods of the timeline) is
+        # the slot's: the one before this one (skipped or not, of this pass or the last) shares
+        # its slot or not. A regular file's are its every stride-th frame; a recording with
+        # irregular frames, or its next pass at a loop offset off the grid, still has one a slot
+        slot = round(pts / period) // stride
+        if stride > 1 and slot == round(self._last_pts_ns / period) // stride:
             return True
         if now - (self._t0 + pts) <= stride * period:
             self._late_since = None
