@@ -37,7 +37,7 @@ import numpy as np
 from mocapd.daemon.config import Config, load_config, validate_dict
 from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.daemon.pipeline import Components, FrameResult, Pipeline, default_components
-from mocapd.daemon.writable import same_file, save_npz_deterministic, write_problem
+from mocapd.daemon.writable import foreign_file, same_file, save_npz_deterministic, write_problem
 from mocapd.drivers.outputs.timegrid import snap_rate
 from mocapd.fitting.types import N_KP
 
@@ -140,14 +140,25 @@ def replay_config(inputs: list[str | Path], base: Config | None = None, *, realt
     return validate_dict(d, base.source or "<replay>", check_files=False).model_copy(update={"source": base.source})
 
 
-def check_output_path(path: str | Path, option: str, inputs: list[str | Path] = ()) -> Path:
+#: the members by which an existing file is known as a replay's POSES.npz (replaced by --out-poses)
+POSES_MEMBERS = ("poses", "trans", "kp3d", "kp3d_conf", "timestamps_ns", "tracking")
+
+
+def check_output_path(path: str | Path, option: str, inputs: list[str | Path] = (), writes: str = "npz") -> Path:
     """Make sure ``path`` can be written before the replay starts (its folder is created,
-    a probe file is written there and removed). Raises ConfigError naming ``option``."""
+    a probe file is written there and removed) and replaces nothing but an earlier output of
+    its kind (``writes``: "npz", a POSES.npz; "mcap", a recording). Raises ConfigError naming
+    ``option``."""
     p = Path(path).expanduser()
     if p.is_dir():
         raise ConfigError(f"{option} {p}: is a folder, not a file")
     if any(same_file(p, i) for i in inputs):
         raise ConfigError(f"{option} {p}: is one of the inputs")
+    what = foreign_file(p, writes, npz_members=POSES_MEMBERS)
+    if what is not None:  # (a calibration, another take's keypoints: replaced without a word)
+        own = "a replay's POSES.npz" if writes == "npz" else "an MCAP recording"
+        raise ConfigError(f"{option} {p}: exists and is {what}, not {own}; refusing to overwrite it "
+                          f"(choose another {option})")
     if (why := write_problem(p.parent)) is not None:
         raise ConfigError(f"{option} {p}: cannot write there ({why})")
     return p
@@ -499,7 +510,7 @@ def main(args) -> int:
     inputs = [*args.inputs, *(f for f in (args.config, args.calib) if f)]
     check_output_path(args.out_poses, "--out-poses", inputs)
     if args.out_recording:
-        check_output_path(args.out_recording, "--out-recording", inputs)
+        check_output_path(args.out_recording, "--out-recording", inputs, writes="mcap")
         if Path(args.out_recording).expanduser().resolve() == Path(args.out_poses).expanduser().resolve():
             raise ConfigError("--out-recording and --out-poses name the same file")
     if args.max_frames is not None and args.max_frames < 1:

@@ -16,7 +16,7 @@ import numpy as np
 
 from mocapd.daemon.errors import MocapError
 
-__all__ = ["npz_path", "replace_atomically", "save_npz_deterministic", "same_file", "write_problem"]
+__all__ = ["foreign_file", "npz_path", "replace_atomically", "save_npz_deterministic", "same_file", "write_problem"]
 
 
 def same_file(out: str | Path, other: str | Path | None) -> bool:
@@ -49,6 +49,43 @@ def write_problem(folder: str | Path, create: bool = True) -> str | None:
     except OSError as e:
         return str(e.strerror or e)
     return None
+
+
+_MCAP_MAGIC = b"\x89MCAP0\r\n"  # (drivers.recording.MAGIC; not imported: that pulls in the mcap library)
+
+
+def foreign_file(path: str | Path, writes: str, *, npz_members: tuple[str, ...] = (),
+                 replace_own: bool = True) -> str | None:
+    """What the file at ``path`` is when an output of kind ``writes`` ("mcap" or "npz") would
+    destroy something of the user's there; None when writing may go ahead: no file, an empty
+    one, or (with ``replace_own``) one of the same kind (an MCAP recording; an npz holding every
+    one of ``npz_members``). Callers name the option and refuse."""
+    p = Path(path).expanduser()
+    try:
+        if not p.is_file() or p.stat().st_size == 0:
+            return None
+        with open(p, "rb") as f:
+            head = f.read(512)
+    except OSError as e:
+        return f"unreadable ({e.strerror or e})"
+    if head.startswith(_MCAP_MAGIC):
+        return None if writes == "mcap" and replace_own else "an MCAP recording"
+    if head.startswith(b"PK\x03\x04"):
+        try:
+            with zipfile.ZipFile(p) as z:
+                names = sorted(n.removesuffix(".npy") for n in z.namelist())
+        except (OSError, zipfile.BadZipFile):
+            return "a damaged zip or npz"
+        if writes == "npz" and replace_own and all(m in names for m in npz_members):
+            return None
+        return f"an npz with {', '.join(names[:6]) or 'no arrays'}" + (", ..." if len(names) > 6 else "")
+    if head.startswith(b"\x89PNG") or head.startswith(b"\xff\xd8\xff"):
+        return "an image"
+    if head[4:8] == b"ftyp" or head.startswith(b"RIFF") or head.startswith(b"\x1a\x45\xdf\xa3"):
+        return "a video"
+    if b"\0" not in head and head.decode("utf-8", errors="replace").count("\ufffd") <= 1:
+        return "a text file"
+    return "a binary file"
 
 
 def npz_path(out: str | Path) -> Path:

@@ -165,6 +165,30 @@ def test_the_output_may_not_be_a_file_the_config_reads(tmp_path, capsys, which):
     assert target.read_bytes() == before
 
 
+@pytest.mark.parametrize("existing", ["take", "npz", "text"])
+def test_the_output_never_replaces_a_file_that_is_there(tmp_path, capsys, existing):
+    """-o naming an existing file (an earlier take, a pose npz, a calibration) replaced it with
+    the new recording without a word."""
+    cfg = write_config(tmp_path)
+    target = tmp_path / "there.mcap"
+    if existing == "take":
+        assert cli_main(["record", "-c", str(cfg), "-o", str(target), "--frames", "2"]) == 0
+        capsys.readouterr()
+    elif existing == "npz":
+        np.savez(target, kp3d=np.zeros((2, 26, 3)))
+        target = target.with_name(target.name + ".npz")
+    else:
+        target.write_text('[cam01]\nmatrix = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\n')
+    before = target.read_bytes()
+    assert cli_main(["record", "-c", str(cfg), "-o", str(target), "--frames", "2"]) == 2
+    err = capsys.readouterr().err
+    assert f"--out {target}: exists and is " in err and "refusing to overwrite it" in err
+    assert target.read_bytes() == before
+    empty = tmp_path / "empty.mcap"  # an empty file holds nothing to lose
+    empty.write_bytes(b"")
+    assert cli_main(["record", "-c", str(cfg), "-o", str(empty), "--frames", "2"]) == 0
+
+
 @pytest.mark.parametrize("where", ["under_a_file", "a_file"])
 def test_a_recording_dir_it_cannot_write_is_named_by_its_config_line(tmp_path, capsys, where):
     """Without -o the take goes to recording.dir, which load_config checks only when the daemon

@@ -412,6 +412,53 @@ def test_unwritable_output_paths_fail_before_the_replay_starts(tmp_path, option,
     assert not started
 
 
+@pytest.mark.parametrize("option, existing, refused", [
+    ("--out-poses", "calibration", True),     # a calibration TOML was replaced by the pose npz
+    ("--out-poses", "keypoints", True),       # another take's keypoints npz
+    ("--out-poses", "poses", False),          # an earlier POSES.npz: replaced, as a rerun does
+    ("--out-recording", "keypoints", True),
+    ("--out-recording", "calibration", True),
+    ("--out-recording", "recording", False),  # an earlier recording of the replay
+])
+def test_an_output_never_replaces_a_file_of_another_kind(tmp_path, option, existing, refused, capsys,
+                                                         monkeypatch):
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon import cli
+    from mocapd.daemon import replay as replay_mod
+    from mocapd.drivers.recording import McapRecorder
+
+    started = []
+    monkeypatch.setattr(replay_mod, "run_replay", lambda *a, **k: started.append(1) or (_ for _ in ()).throw(
+        MocapError("stopped here")))
+    vid = _videos(tmp_path, 1)[0]
+    target = tmp_path / f"{existing} file.x"
+    if existing == "calibration":
+        save_calibration({"v": CameraModel.from_fov("v", (64, 48), 60.0)}, target)
+    elif existing == "keypoints":
+        np.savez(target, kp3d=np.zeros((2, 26, 3)), conf=np.ones((2, 26)))
+        target = target.with_name(target.name + ".npz")
+    elif existing == "poses":
+        save_npz_deterministic(target, {k: np.zeros(2) for k in replay_mod.POSES_MEMBERS})
+    else:
+        with McapRecorder(target):
+            pass
+    before = target.read_bytes()
+    args = ["replay", str(vid), "--out-poses", str(tmp_path / "p.npz")]
+    if option == "--out-poses":
+        args[3] = str(target)
+    else:
+        args += ["--out-recording", str(target)]
+    assert cli.main(args) == 2
+    err = capsys.readouterr().err
+    assert target.read_bytes() == before and "Traceback" not in err
+    if refused:
+        assert f"{option} {target}: exists and is " in err and "refusing to overwrite it" in err
+        assert not started
+    else:
+        assert "stopped here" in err and started
+
+
 def test_pose_file_that_cannot_be_written_is_a_clear_error(tmp_path):
     from mocapd.daemon.errors import MocapError
 
