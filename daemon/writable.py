@@ -56,10 +56,10 @@ _MCAP_MAGIC = b"\x89MCAP0\r\n"  # (drivers.recording.MAGIC; not imported: that p
 
 def foreign_file(path: str | Path, writes: str, *, npz_members: tuple[str, ...] = (),
                  replace_own: bool = True) -> str | None:
-    """What the file at ``path`` is when an output of kind ``writes`` ("mcap" or "npz") would
-    destroy something of the user's there; None when writing may go ahead: no file, an empty
-    one, or (with ``replace_own``) one of the same kind (an MCAP recording; an npz holding every
-    one of ``npz_members``). Callers name the option and refuse."""
+    """What the file at ``path`` is when an output of kind ``writes`` ("mcap", "npz" or "video")
+    would destroy something of the user's there; None when writing may go ahead: no file, an
+    empty one, or (with ``replace_own``) one of the same kind (an MCAP recording; an npz holding
+    every one of ``npz_members``; an MP4, AVI or MKV video). Callers name the option and refuse."""
     p = Path(path).expanduser()
     try:
         if not p.is_file() or p.stat().st_size == 0:
@@ -82,7 +82,7 @@ def foreign_file(path: str | Path, writes: str, *, npz_members: tuple[str, ...] 
     if head.startswith(b"\x89PNG") or head.startswith(b"\xff\xd8\xff"):
         return "an image"
     if head[4:8] == b"ftyp" or head.startswith(b"RIFF") or head.startswith(b"\x1a\x45\xdf\xa3"):
-        return "a video"
+        return None if writes == "video" and replace_own else "a video"
     if b"\0" not in head and head.decode("utf-8", errors="replace").count("\ufffd") <= 1:
         return "a text file"
     return "a binary file"

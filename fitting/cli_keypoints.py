@@ -173,15 +173,20 @@ def _camera_model(args, name: str, size_wh):
         raise ConfigError(f"{args.camera_calib}: {e}") from e
 
 
+#: the members by which an existing file is known as an earlier --out (replaced by a new one)
+KEYPOINTS_MEMBERS = ("kp2d", "conf", "kp3d", "timestamps_ns", "found")
+
+
 def _check_outputs(args, src: Path) -> tuple[Path, Path | None]:
     """The paths --out (``.npz`` appended where numpy would append it) and --overlay write,
     checked before the model loads and any frame is processed: not a folder, their folders
     made and taking a new file, and neither the input, the calibration or the other. Raises
     MocapError naming the option (a bad --out was a traceback after every frame; --overlay
     naming the input truncated the video being read; --out without .npz printed a name
-    numpy had not written, and a folder became ``folder.npz`` beside it)."""
+    numpy had not written, and a folder became ``folder.npz`` beside it). An existing file
+    is replaced only when it is an earlier output of the option (a keypoints npz, a video)."""
     from mocapd.daemon.errors import MocapError
-    from mocapd.daemon.writable import npz_path, same_file, write_problem
+    from mocapd.daemon.writable import foreign_file, npz_path, same_file, write_problem
 
     out = Path(args.out).expanduser()
     if out.is_dir():
@@ -198,6 +203,13 @@ def _check_outputs(args, src: Path) -> tuple[Path, Path | None]:
                 raise MocapError(f"{option} {given}: is {what}; give it another file name (it would be overwritten)")
         if (why := write_problem(path.parent)) is not None:
             raise MocapError(f"{option} {given}: cannot write there ({why})")
+        # only an earlier output of its kind is replaced (a replay's poses, a fit, a
+        # calibration were overwritten without a word)
+        own = "a keypoints npz" if option == "--out" else "a video"
+        what = foreign_file(path, "npz" if option == "--out" else "video", npz_members=KEYPOINTS_MEMBERS)
+        if what is not None:
+            raise MocapError(f"{option} {given}: exists and is {what}, not {own}; refusing to overwrite it "
+                             f"(choose another {option})")
     if len(paths) == 2 and same_file(paths[0][2], paths[1][2]):
         raise MocapError("--out and --overlay name the same file")
     return out, (paths[1][2] if len(paths) == 2 else None)

@@ -1052,6 +1052,32 @@ def test_keypoints_verb_names_the_file_it_wrote(tmp_path, monkeypatch, capfd):
     assert not (tmp_path / "res.npz").exists()
 
 
+def test_keypoints_verb_replaces_only_an_earlier_output_of_its_kind(tmp_path, monkeypatch, capfd):
+    """--out naming a replay's poses.npz (or a fit, any other npz) and --overlay naming a
+    calibration TOML replaced them without a word; an earlier keypoints npz and an earlier
+    overlay video are still replaced, as a rerun does."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
+    monkeypatch.setattr(_ScriptedDetector, "script", ["body"] * 8)
+    imgs = _image_folder(tmp_path, 2)
+    poses = tmp_path / "poses.npz"
+    np.savez(poses, poses=np.zeros((2, 72)), kp3d=np.zeros((2, 26, 3)), kp3d_conf=np.ones((2, 26)))
+    calib = tmp_path / "calib.toml"
+    calib.write_text('[cam01]\nmatrix = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]\n')
+    before = poses.read_bytes(), calib.read_text()
+    assert main(["keypoints", str(imgs), "--out", str(poses)]) == 2
+    err = capfd.readouterr().err
+    assert f"--out {poses}: exists and is an npz with kp3d, kp3d_conf, poses, not a keypoints npz" in err
+    assert "refusing to overwrite it" in err
+    assert main(["keypoints", str(imgs), "--out", str(tmp_path / "k.npz"), "--overlay", str(calib)]) == 2
+    assert f"--overlay {calib}: exists and is a text file, not a video" in capfd.readouterr().err
+    assert (poses.read_bytes(), calib.read_text()) == before and not (tmp_path / "k.npz").exists()
+    args = ["keypoints", str(imgs), "--out", str(tmp_path / "k.npz"), "--overlay", str(tmp_path / "o.mp4")]
+    assert main(args) == 0 and main(args) == 0, capfd.readouterr().err  # a rerun replaces its own outputs
+
+
 def test_keypoints_verb_on_a_folder_of_videos_says_to_give_the_video(tmp_path, monkeypatch, capfd):
     """A folder holding the videos (not frames) said only "no frames read from videos"."""
     from mocapd.daemon.cli import main
