@@ -137,15 +137,20 @@ def _out_toml(text: str) -> Path:
     """``--out``: a path ending in .toml that is free, empty, or already a calibration TOML.
 
     Anything else that is there (a Qualisys file, a daemon config, an image) would be
-    destroyed by writing: refused with ConfigError, saying what the file is.
+    destroyed by writing: refused with ConfigError, saying what the file is; so is a folder
+    that cannot take a new file.
     """
     from mocapd.daemon.errors import ConfigError
+    from mocapd.daemon.writable import write_problem
 
     p = Path(text)
     if p.suffix.lower() != ".toml":
         raise ConfigError(f"--out {p}: calibrations are written as TOML: give a path ending in .toml")
     if p.exists() and not p.is_file():
         raise ConfigError(f"--out {p}: is a folder, not a calibration TOML")
+    # before any detection work (a path under a file, /proc: an OSError traceback at the end)
+    if (why := write_problem(p.parent)) is not None:
+        raise ConfigError(f"--out {p}: cannot write there ({why})")
     if p.is_file() and p.stat().st_size > 0:
         what = _not_calibration(p)
         if what:
@@ -171,6 +176,17 @@ def _not_calibration(p: Path) -> str | None:
     return f"a TOML file without a camera table (keys: {keys})" if keys else "a TOML file without a camera table"
 
 
+def _save(cams: dict, out: Path, metadata: dict) -> None:
+    """save_calibration, its OSError (disk full, the folder removed meanwhile) a ConfigError naming --out."""
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.errors import ConfigError
+
+    try:
+        save_calibration(cams, out, metadata)
+    except OSError as e:
+        raise ConfigError(f"--out {out}: cannot write it ({e.strerror or e})") from e
+
+
 def _merge_into(out: Path, cams: dict, metadata: dict) -> tuple[dict, dict]:
     """Existing cameras of ``out`` (if any) updated with ``cams``."""
     from mocapd.calibration.formats import read_calibration
@@ -184,7 +200,6 @@ def _merge_into(out: Path, cams: dict, metadata: dict) -> tuple[dict, dict]:
 
 
 def _intrinsics(args) -> int:
-    from mocapd.calibration.formats import save_calibration
     from mocapd.calibration.intrinsics import calibrate_intrinsics, image_out_problem
     from mocapd.daemon.errors import ConfigError
 
@@ -206,7 +221,7 @@ def _intrinsics(args) -> int:
     cam = res.camera if old is None else res.camera.with_pose(old.R, old.t)
     cams[name] = cam
     meta[f"intrinsics_rms_px_{name}"] = round(res.rms_px, 4)
-    save_calibration(cams, out, meta)
+    _save(cams, out, meta)
     print(res.summary())
     print(f"wrote {out} ({len(cams)} cameras) and {png}")
     return 0
@@ -214,7 +229,7 @@ def _intrinsics(args) -> int:
 
 def _extrinsics(args) -> int:
     from mocapd.calibration.extrinsics import calibrate_extrinsics, detect_views
-    from mocapd.calibration.formats import load_calibration, save_calibration
+    from mocapd.calibration.formats import load_calibration
     from mocapd.calibration.intrinsics import missing_sources
     from mocapd.daemon.errors import ConfigError
 
@@ -254,7 +269,7 @@ def _extrinsics(args) -> int:
     res = calibrate_extrinsics(board, {n: intr[n] for n in sources}, dets,
                                refine_intrinsics=args.refine_intrinsics)
     cams = {n: res.cameras[n] for n in intr if n in res.cameras}
-    save_calibration(cams, out, {"adjusted": True, "error": round(res.rms_px, 4),
+    _save(cams, out, {"adjusted": True, "error": round(res.rms_px, 4),
                                  "world": "board at frame " + str(res.reference_frame)})
     print(res.summary())
     if others:
@@ -264,13 +279,13 @@ def _extrinsics(args) -> int:
 
 
 def _import_qca(args) -> int:
-    from mocapd.calibration.formats import import_qca, save_calibration, to_y_up
+    from mocapd.calibration.formats import import_qca, to_y_up
 
     out = _out_toml(args.out)
     cams = import_qca(args.file, binning_factor=args.binning)
     if args.y_up:
         cams = to_y_up(cams)
-    save_calibration(cams, out, {"source": f"qualisys {Path(args.file).name}",
+    _save(cams, out, {"source": f"qualisys {Path(args.file).name}",
                                       "world_up": "y" if args.y_up else "z"})
     print(f"wrote {args.out}: {len(cams)} cameras ({', '.join(cams)})")
     return 0

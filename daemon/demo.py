@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 
 from mocapd.daemon.config import load_config, validate_dict
-from mocapd.daemon.errors import MocapError
+from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.fitting.types import HALPE_BONES
 
 log = logging.getLogger("mocapd.demo")
@@ -260,8 +260,12 @@ def main(args) -> int:
     )
     from mocapd.fitting.body_model import load_body_model
 
-    out = Path(args.out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out).expanduser().resolve()
+    from mocapd.daemon.writable import write_problem
+
+    # (a file there, a path under a file, /proc: an OSError traceback before the footage)
+    if (why := write_problem(out)) is not None:
+        raise ConfigError(f"--out {args.out}: cannot make or write folder {out}: {why}")
     print("fetching the Pose2Sim demo footage (cached after the first run) ...", flush=True)
     root, videos = _fetch()
     qca = root / "calibration" / "Calib.qca.txt"

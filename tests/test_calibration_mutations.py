@@ -662,6 +662,39 @@ def test_cli_refuses_bad_cameras_out_folders_and_values(tmp_path, capsys):
     assert _cli(capsys, "calibrate")[0] == 2  # no command: usage, not success
 
 
+@pytest.mark.realdata
+@pytest.mark.parametrize("where", ["under_a_file", "proc"])
+def test_an_out_that_cannot_be_written_is_named_before_any_work(tmp_path, capsys, monkeypatch, pose2sim_demo,
+                                                                where):
+    """--out under a file or in /proc was an OSError traceback out of save_calibration, after the
+    detection and the solve."""
+    from mocapd.calibration import intrinsics
+
+    monkeypatch.setattr(intrinsics, "calibrate_intrinsics", lambda *a, **k: pytest.fail("the work started"))
+    (tmp_path / "file").write_text("")
+    out = tmp_path / "file" / "c.toml" if where == "under_a_file" else Path("/proc/mocapd-test.toml")
+    qca = pose2sim_demo / "calibration" / "Calib.qca.txt"
+    (tmp_path / "imgs").mkdir()
+    for argv in (["import-qca", qca], ["intrinsics", tmp_path / "imgs", "--no-progress"]):
+        rc, _, err = _cli(capsys, "calibrate", *argv, "--out", out)
+        assert rc == 2 and f"--out {out}: cannot write there (" in err, (argv, err)
+    assert (tmp_path / "file").read_text() == ""
+
+
+@pytest.mark.realdata
+def test_a_failed_write_of_out_is_named(tmp_path, capsys, monkeypatch, pose2sim_demo):
+    """The disk filling (or the folder going) while --out is written was an OSError traceback."""
+    from mocapd.calibration import formats
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(formats, "save_calibration", full)
+    out = tmp_path / "c.toml"
+    rc, _, err = _cli(capsys, "calibrate", "import-qca", pose2sim_demo / "calibration" / "Calib.qca.txt", "--out", out)
+    assert rc == 2 and f"--out {out}: cannot write it (No space left on device)" in err, err
+
+
 def test_views_of_different_sizes_are_named():
     """The error gave the sizes only: which of a folder's images was the odd one was left to find."""
     board = Board("checkerboard", (7, 5), 0.04)

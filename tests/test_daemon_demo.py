@@ -33,6 +33,21 @@ def test_missing_parts_are_named_not_faked(monkeypatch, capsys):
     assert "cannot run the full pipeline yet" in err and "teleporter" in err
 
 
+@pytest.mark.parametrize("where", ["a_file", "under_a_file", "proc"])
+def test_an_out_folder_that_cannot_be_made_is_named_before_any_work(tmp_path, capsys, monkeypatch, where):
+    """--out naming a file, a path under one or /proc was an OSError traceback (FileExistsError,
+    NotADirectoryError, FileNotFoundError) out of mkdir."""
+    from mocapd.daemon.cli import main
+
+    monkeypatch.setattr(demo, "_fetch", lambda: pytest.fail("the demo started"))
+    (tmp_path / "file").write_text("mine")
+    out = {"a_file": tmp_path / "file", "under_a_file": tmp_path / "file" / "demo", "proc": Path("/proc/mocapd-demo")}
+    assert main(["demo", "--out", str(out[where]), "--no-preview", "--no-video"]) == 2
+    err = capsys.readouterr().err
+    assert f"mocapd demo: error: --out {out[where]}: cannot make or write folder" in err and "Traceback" not in err
+    assert (tmp_path / "file").read_text() == "mine"
+
+
 def test_overlay_draws_keypoints_and_mesh(tmp_path):
     from mocapd.calibration.camera import CameraModel
     from mocapd.daemon.pipeline import FrameResult
