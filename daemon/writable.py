@@ -57,11 +57,14 @@ _MCAP_MAGIC = b"\x89MCAP0\r\n"  # (drivers.recording.MAGIC; not imported: that p
 def foreign_file(path: str | Path, writes: str, *, npz_members: tuple[str, ...] = (),
                  replace_own: bool = True) -> str | None:
     """What the file at ``path`` is when an output of kind ``writes`` ("mcap", "npz" or "video")
-    would destroy something of the user's there; None when writing may go ahead: no file, an
+    would destroy something of the user's there (a device node included: the writers' atomic
+    rename would replace it); None when writing may go ahead: no file, an
     empty one, or (with ``replace_own``) one of the same kind (an MCAP recording; an npz holding
     every one of ``npz_members``; an MP4, AVI or MKV video). Callers name the option and refuse."""
     p = Path(path).expanduser()
     try:
+        if p.exists() and not p.is_file() and not p.is_dir():  # (the atomic rename replaced /dev/full)
+            return "a device, pipe or socket"
         if not p.is_file() or p.stat().st_size == 0:
             return None
         with open(p, "rb") as f:

@@ -206,6 +206,8 @@ def output_path(out) -> Path:
 
     if (why := write_problem(folder)) is not None:
         raise MocapError(f"--out {out}: cannot write in folder {folder} ({why})")
+    if p.exists() and not p.is_file():  # a device, a pipe: the atomic rename would replace it
+        raise MocapError(f"--out {out}: {p} is not a regular file (a device, pipe or socket)")
     if p.exists() and not os.access(p, os.W_OK):
         raise MocapError(f"--out {out}: {p} exists and is not writable")
     return p

@@ -493,6 +493,21 @@ def test_out_poses_are_continuous_through_pi(tmp_path):
     assert np.linalg.norm(np.diff(root, axis=0), axis=1).max() < 0.3
 
 
+def test_out_that_is_a_device_or_pipe_is_refused(tmp_path, body_file, capsys):
+    """The atomic rename replaced a device node or pipe named by --out with the fit (as
+    replay's --out-poses replaced /dev/full)."""
+    import os
+
+    from mocapd.daemon.cli import main
+
+    inp = tmp_path / "in.npz"
+    np.savez(inp, kp3d=np.zeros((2, 26, 3)))
+    fifo = tmp_path / "pipe.npz"
+    os.mkfifo(fifo)
+    assert main(["fit", str(inp), "--out", str(fifo), "--body", str(body_file)]) == 2
+    assert f"--out {fifo}: {fifo} is not a regular file" in capsys.readouterr().err and fifo.is_fifo()
+
+
 def test_the_output_may_not_be_the_input(tmp_path, body_file, capsys):
     """--out naming the input (or the --config / --body file) overwrote it with the fit."""
     _, _, _, kp = _seq(4)

@@ -419,6 +419,8 @@ def test_unwritable_output_paths_fail_before_the_replay_starts(tmp_path, option,
     ("--out-recording", "keypoints", True),
     ("--out-recording", "calibration", True),
     ("--out-recording", "recording", False),  # an earlier recording of the replay
+    ("--out-poses", "fifo", True),            # a device node (/dev/full) was replaced by the rename
+    ("--out-recording", "fifo", True),
 ])
 def test_an_output_never_replaces_a_file_of_another_kind(tmp_path, option, existing, refused, capsys,
                                                          monkeypatch):
@@ -440,10 +442,14 @@ def test_an_output_never_replaces_a_file_of_another_kind(tmp_path, option, exist
         target = target.with_name(target.name + ".npz")
     elif existing == "poses":
         save_npz_deterministic(target, {k: np.zeros(2) for k in replay_mod.POSES_MEMBERS})
+    elif existing == "fifo":
+        import os
+
+        os.mkfifo(target)
     else:
         with McapRecorder(target):
             pass
-    before = target.read_bytes()
+    before = target.read_bytes() if existing != "fifo" else None
     args = ["replay", str(vid), "--out-poses", str(tmp_path / "p.npz")]
     if option == "--out-poses":
         args[3] = str(target)
@@ -451,7 +457,7 @@ def test_an_output_never_replaces_a_file_of_another_kind(tmp_path, option, exist
         args += ["--out-recording", str(target)]
     assert cli.main(args) == 2
     err = capsys.readouterr().err
-    assert target.read_bytes() == before and "Traceback" not in err
+    assert (target.is_fifo() if existing == "fifo" else target.read_bytes() == before) and "Traceback" not in err
     if refused:
         assert f"{option} {target}: exists and is " in err and "refusing to overwrite it" in err
         assert not started
