@@ -291,7 +291,7 @@ def _iter_video(path: Path, every_s: float, max_frames: int):
     """Every ``every_s`` seconds of the video, at most ``max_frames`` frames (the others are
     grabbed, not decoded). Raises DeviceNotAvailable when the video does not open."""
     reader = cv2_capture.VideoReader(path)
-    step = max(1, round(every_s * reader.fps))
+    step = max(1, round(min(every_s * reader.fps, 2.0**62)))  # (--every-s 1e308: inf frames, OverflowError)
     if reader.frame_count and reader.frame_count / step > max_frames:
         step = math.ceil(reader.frame_count / max_frames)
     reader.every = step

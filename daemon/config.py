@@ -144,7 +144,7 @@ class FittingConfig(Section):
     """KAMA articulation and the per-frame refinement."""
 
     body: str = Field("open", description='"open" (shipped) or a path to a body-model npz / SMPL .npz / .pkl')
-    iters: int = Field(5, ge=0, description="refinement iterations per frame (0 = KAMA only)")
+    iters: int = Field(5, ge=0, le=1000, description="refinement iterations per frame (0 = KAMA only)")
     solver: Literal["adam", "lm"] = Field("lm", description="refinement solver: lm (Levenberg-Marquardt, default: wins bench/fitting.py) or adam (the paper's)")
     lr: float = Field(0.02, gt=0, description="Adam learning rate")
     w_2d: float = Field(1.0, ge=0, description="weight of the 2D reprojection term L2D (squared pixels of a 256-px crop framing 1.25x the person, mean over the views)")

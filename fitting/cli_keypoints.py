@@ -231,13 +231,24 @@ def main(args) -> int:
         log.error("input %s: an MCAP recording; keypoints takes a video or an image folder "
                   "(mocapd replay runs a recording: --out-poses holds its keypoints)", src)
         return 2
+    from pydantic import ValidationError
+
+    from mocapd.daemon.errors import MocapError
+
+    try:
+        cfg = ModelConfig(
+            path=args.model,
+            intra_op_threads=args.threads,
+            detector=args.detector,
+            stature_m=args.stature,
+        )
+    except ValidationError as e:  # e.g. --threads 99999999999999999999: one line naming the option
+        err = e.errors()[0]
+        key = str(err["loc"][0]) if err.get("loc") else ""
+        opt = {"path": "--model", "intra_op_threads": "--threads", "detector": "--detector",
+               "stature_m": "--stature"}.get(key, key)  # fmt: skip
+        raise MocapError(f"{opt} {err.get('input')}: {err['msg']}") from e
     out, overlay = _check_outputs(args, src)  # before the model loads: a bad one costs no work
-    cfg = ModelConfig(
-        path=args.model,
-        intra_op_threads=args.threads,
-        detector=args.detector,
-        stature_m=args.stature,
-    )
     det = PersonKeypointDetector(cfg, with_mask=False)
     name = src.stem
     cam = None

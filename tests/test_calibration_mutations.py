@@ -477,6 +477,8 @@ def test_video_sampling_every_s_and_frame_cap(tmp_path):
     assert names == [f"{path}#{i}" for i in range(0, 40, 5)]
     names = [n for n, _ in iter_images([path], every_s=0.1, max_video_frames=4)]  # 40 frames, 4 at most
     assert names == [f"{path}#{i}" for i in range(0, 40, 10)]
+    # a finite --every-s whose frame step overflows (1e308 s at 10 fps) was an OverflowError
+    assert [n for n, _ in iter_images([path], every_s=1e308)] == [f"{path}#0"]
 
 
 def test_views_without_a_board_are_reported(tmp_path):

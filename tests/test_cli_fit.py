@@ -255,6 +255,9 @@ def test_bad_option_values_refused(tmp_path, body_file, capsys):
     np.savez(inp, kp3d=kp)
     assert _fit(inp, tmp_path / "o.npz", body_file, "--iters", "-3") == 2
     _one_error_line(capsys, "--iters -3", "greater than or equal to 0")
+    # more than a C integer holds: an OverflowError out of the compiled solver, after the KAMA
+    assert _fit(inp, tmp_path / "o.npz", body_file, "--iters", "99999999999999999999") == 2
+    _one_error_line(capsys, "--iters 99999999999999999999", "less than or equal to 1000")
 
 
 def test_out_checked_before_fitting(tmp_path, body_file, capsys, monkeypatch):

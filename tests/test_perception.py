@@ -447,6 +447,19 @@ def test_keypoints_verb_refuses_bad_option_values(tmp_path, capsys, option, valu
     assert not (tmp_path / "k.npz").exists()
 
 
+def test_keypoints_verb_names_an_option_its_model_config_refuses(tmp_path, capsys):
+    """--threads beyond ModelConfig's 1024 was a pydantic ValidationError traceback."""
+    from mocapd.daemon.cli import main
+
+    (tmp_path / "imgs").mkdir()
+    assert main(["keypoints", str(tmp_path / "imgs"), "--out", str(tmp_path / "k.npz"), "--threads",
+                 "99999999999999999999"]) == 2
+    err = capsys.readouterr().err
+    assert "mocapd keypoints: error: --threads 99999999999999999999: Input should be less than or equal to 1024" \
+        in err and "Traceback" not in err
+    assert not (tmp_path / "k.npz").exists()
+
+
 def test_unloadable_detector_model_is_a_model_error(tmp_path):
     from mocapd.fitting.detector import BlazePoseDetector
 
