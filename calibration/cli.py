@@ -101,6 +101,11 @@ def main(args) -> int:
             "show": _show}[cmd](args)
 
 
+#: the largest board image ``calibrate board`` writes (an A0 sheet at 600 dpi is 19866 x 28087 px)
+MAX_BOARD_SIDE_PX = 32767
+MAX_BOARD_PIXELS = 2**29
+
+
 def _board_png(args) -> int:
     import cv2
 
@@ -111,12 +116,17 @@ def _board_png(args) -> int:
     if why:
         raise ConfigError(f"--out {args.out}: {why}")
     board = _board(args)
+    c, r = board.corners
+    w, h = ((n + 1) * args.px_per_square + 2 * (args.px_per_square // 2) for n in (c, r))
+    if max(w, h) > MAX_BOARD_SIDE_PX or w * h > MAX_BOARD_PIXELS:  # (numpy's MemoryError, OpenCV's ValueError)
+        raise ConfigError(f"--corners {args.corners} at --px-per-square {args.px_per_square}: a {w}x{h} image; "
+                          f"at most {MAX_BOARD_SIDE_PX} px a side and {MAX_BOARD_PIXELS} pixels "
+                          "(give a smaller --px-per-square)")
     img = board.render(px_per_square=args.px_per_square, margin_px=args.px_per_square // 2)
     if not cv2.imwrite(args.out, img):
         from mocapd.calibration.intrinsics import CalibrationError
 
         raise CalibrationError(f"cannot write {args.out}")
-    c, r = board.corners
     print(f"wrote {args.out}: {board.kind} {c + 1}x{r + 1} squares ({c}x{r} inner corners); print it so a "
           f"square measures {board.square_m * 1000:g} mm")
     return 0

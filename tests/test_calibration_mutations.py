@@ -697,6 +697,15 @@ def test_a_failed_write_of_out_is_named(tmp_path, capsys, monkeypatch, pose2sim_
     assert rc == 2 and f"--out {out}: cannot write it (No space left on device)" in err, err
 
 
+@pytest.mark.parametrize("argv", [["--px-per-square", "99999999999999999999"],  # OpenCV's ValueError
+                                  ["--corners", "99999x99999"],                   # numpy's MemoryError
+                                  ["--corners", "400x400", "--px-per-square", "2000"]])
+def test_a_board_image_too_large_to_make_is_named(tmp_path, capsys, argv):
+    rc, _, err = _cli(capsys, "calibrate", "board", *argv, "--out", tmp_path / "b.png")
+    assert rc == 2 and "px a side" in err and "give a smaller --px-per-square" in err, err
+    assert not (tmp_path / "b.png").exists()
+
+
 def test_views_of_different_sizes_are_named():
     """The error gave the sizes only: which of a folder's images was the odd one was left to find."""
     board = Board("checkerboard", (7, 5), 0.04)
