@@ -477,6 +477,8 @@ def test_video_sampling_every_s_and_frame_cap(tmp_path):
     assert names == [f"{path}#{i}" for i in range(0, 40, 5)]
     names = [n for n, _ in iter_images([path], every_s=0.1, max_video_frames=4)]  # 40 frames, 4 at most
     assert names == [f"{path}#{i}" for i in range(0, 40, 10)]
+    # a finite --every-s whose frame step overflows (1e308 s at 10 fps) was an OverflowError
+    assert [n for n, _ in iter_images([path], every_s=1e308)] == [f"{path}#0"]
 
 
 def test_views_without_a_board_are_reported(tmp_path):
@@ -660,6 +662,48 @@ def test_cli_refuses_bad_cameras_out_folders_and_values(tmp_path, capsys):
     rc, _, err = _cli(capsys, "calibrate", "board", "--square-mm", "inf", "--out", tmp_path / "b.png")
     assert rc == 2 and "argument --square-mm: must be a number > 0, got 'inf'" in err, err
     assert _cli(capsys, "calibrate")[0] == 2  # no command: usage, not success
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("where", ["under_a_file", "proc"])
+def test_an_out_that_cannot_be_written_is_named_before_any_work(tmp_path, capsys, monkeypatch, pose2sim_demo,
+                                                                where):
+    """--out under a file or in /proc was an OSError traceback out of save_calibration, after the
+    detection and the solve."""
+    from mocapd.calibration import intrinsics
+
+    monkeypatch.setattr(intrinsics, "calibrate_intrinsics", lambda *a, **k: pytest.fail("the work started"))
+    (tmp_path / "file").write_text("")
+    out = tmp_path / "file" / "c.toml" if where == "under_a_file" else Path("/proc/mocapd-test.toml")
+    qca = pose2sim_demo / "calibration" / "Calib.qca.txt"
+    (tmp_path / "imgs").mkdir()
+    for argv in (["import-qca", qca], ["intrinsics", tmp_path / "imgs", "--no-progress"]):
+        rc, _, err = _cli(capsys, "calibrate", *argv, "--out", out)
+        assert rc == 2 and f"--out {out}: cannot write there (" in err, (argv, err)
+    assert (tmp_path / "file").read_text() == ""
+
+
+@pytest.mark.realdata
+def test_a_failed_write_of_out_is_named(tmp_path, capsys, monkeypatch, pose2sim_demo):
+    """The disk filling (or the folder going) while --out is written was an OSError traceback."""
+    from mocapd.calibration import formats
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(formats, "save_calibration", full)
+    out = tmp_path / "c.toml"
+    rc, _, err = _cli(capsys, "calibrate", "import-qca", pose2sim_demo / "calibration" / "Calib.qca.txt", "--out", out)
+    assert rc == 2 and f"--out {out}: cannot write it (No space left on device)" in err, err
+
+
+@pytest.mark.parametrize("argv", [["--px-per-square", "99999999999999999999"],  # OpenCV's ValueError
+                                  ["--corners", "99999x99999"],                   # numpy's MemoryError
+                                  ["--corners", "400x400", "--px-per-square", "2000"]])
+def test_a_board_image_too_large_to_make_is_named(tmp_path, capsys, argv):
+    rc, _, err = _cli(capsys, "calibrate", "board", *argv, "--out", tmp_path / "b.png")
+    assert rc == 2 and "px a side" in err and "give a smaller --px-per-square" in err, err
+    assert not (tmp_path / "b.png").exists()
 
 
 def test_views_of_different_sizes_are_named():

@@ -255,6 +255,9 @@ def test_bad_option_values_refused(tmp_path, body_file, capsys):
     np.savez(inp, kp3d=kp)
     assert _fit(inp, tmp_path / "o.npz", body_file, "--iters", "-3") == 2
     _one_error_line(capsys, "--iters -3", "greater than or equal to 0")
+    # more than a C integer holds: an OverflowError out of the compiled solver, after the KAMA
+    assert _fit(inp, tmp_path / "o.npz", body_file, "--iters", "99999999999999999999") == 2
+    _one_error_line(capsys, "--iters 99999999999999999999", "less than or equal to 1000")
 
 
 def test_out_checked_before_fitting(tmp_path, body_file, capsys, monkeypatch):
@@ -491,6 +494,21 @@ def test_out_poses_are_continuous_through_pi(tmp_path):
     root = z["poses"][:, :3]
     np.testing.assert_allclose(rotvec_to_rotmat(root), rotvec_to_rotmat(th[:, 0]), atol=0.2)
     assert np.linalg.norm(np.diff(root, axis=0), axis=1).max() < 0.3
+
+
+def test_out_that_is_a_device_or_pipe_is_refused(tmp_path, body_file, capsys):
+    """The atomic rename replaced a device node or pipe named by --out with the fit (as
+    replay's --out-poses replaced /dev/full)."""
+    import os
+
+    from mocapd.daemon.cli import main
+
+    inp = tmp_path / "in.npz"
+    np.savez(inp, kp3d=np.zeros((2, 26, 3)))
+    fifo = tmp_path / "pipe.npz"
+    os.mkfifo(fifo)
+    assert main(["fit", str(inp), "--out", str(fifo), "--body", str(body_file)]) == 2
+    assert f"--out {fifo}: {fifo} is not a regular file" in capsys.readouterr().err and fifo.is_fifo()
 
 
 def test_the_output_may_not_be_the_input(tmp_path, body_file, capsys):
