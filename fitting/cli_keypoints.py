@@ -26,6 +26,9 @@ from mocapd.fitting.types import HALPE_26, HALPE_BONES, N_KP
 log = logging.getLogger(__name__)
 
 
+DEFAULT_HFOV = 70.0  # degrees: --hfov when neither it nor a calibration is given
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from mocapd.calibration.cli import number_arg
 
@@ -41,8 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--hfov",
         type=number_arg(float, 1, 179),  # the range the daemon config's hfov_deg allows
-        default=70.0,
-        help="horizontal FOV (deg, 1..179) when no calibration is given",
+        default=None,
+        help="horizontal FOV (deg, 1..179; default 70) when no calibration is given",
     )
     p.add_argument("--overlay", help="write a video with the skeleton drawn on each frame")
     p.add_argument(
@@ -152,7 +155,7 @@ def _camera_model(args, name: str, size_wh):
     from mocapd.calibration.camera import CameraModel
 
     if not args.camera_calib:
-        return CameraModel.from_fov(name, size_wh, args.hfov)
+        return CameraModel.from_fov(name, size_wh, DEFAULT_HFOV if args.hfov is None else args.hfov)
     from mocapd.calibration.formats import load_calibration
 
     cams = load_calibration(args.camera_calib)
@@ -248,6 +251,13 @@ def main(args) -> int:
         opt = {"path": "--model", "intra_op_threads": "--threads", "detector": "--detector",
                "stature_m": "--stature"}.get(key, key)  # fmt: skip
         raise MocapError(f"{opt} {err.get('input')}: {err['msg']}") from e
+    # options that would be ignored (they were, without a word)
+    if args.camera and not args.camera_calib:
+        raise MocapError(f"--camera {args.camera}: names a camera of --camera-calib; give the calibration too "
+                         "(without one the intrinsics come from --hfov)")
+    if args.hfov is not None and args.camera_calib:
+        raise MocapError(f"--hfov {args.hfov:g}: the intrinsics come from --camera-calib {args.camera_calib}; "
+                         "give one or the other")
     out, overlay = _check_outputs(args, src)  # before the model loads: a bad one costs no work
     det = PersonKeypointDetector(cfg, with_mask=False)
     name = src.stem

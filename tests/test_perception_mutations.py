@@ -1101,3 +1101,29 @@ def test_keypoints_verb_on_a_recording_points_to_replay(tmp_path, capfd):
     assert main(["keypoints", str(tmp_path / "take.mcap"), "--out", str(tmp_path / "k.npz")]) == 2
     err = capfd.readouterr().err
     assert "an MCAP recording" in err and "mocapd replay" in err and not (tmp_path / "k.npz").exists()
+
+
+def test_keypoints_verb_refuses_options_it_would_ignore(tmp_path, monkeypatch, capfd):
+    """--camera without --camera-calib, and --hfov with it, were ignored without a word (the
+    FOV intrinsics, or the calibration's, were used all the same)."""
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
+    monkeypatch.setattr(_ScriptedDetector, "script", ["body"] * 4)
+    imgs = _image_folder(tmp_path, 2)
+    calib = tmp_path / "calib.toml"
+    K = np.array([[1500.0, 0, 539.5], [0, 1500, 959.5], [0, 0, 1]])  # the folder's 1080x1920 frames
+    save_calibration({"cam01": CameraModel("cam01", K, np.zeros(5), (1080, 1920))}, calib)
+    out = tmp_path / "k.npz"
+    assert main(["keypoints", str(imgs), "--out", str(out), "--camera", "cam01"]) == 2
+    assert "--camera cam01: names a camera of --camera-calib; give the calibration too" in capfd.readouterr().err
+    assert main(["keypoints", str(imgs), "--out", str(out), "--camera-calib", str(calib), "--hfov", "60"]) == 2
+    assert f"--hfov 60: the intrinsics come from --camera-calib {calib}" in capfd.readouterr().err
+    assert not out.exists()
+    assert main(["keypoints", str(imgs), "--out", str(out), "--camera-calib", str(calib), "--camera", "cam01"]) == 0
+    np.testing.assert_allclose(np.load(out)["K"], K)
+    assert main(["keypoints", str(imgs), "--out", str(out)]) == 0  # no calibration: the 70 deg default
+    assert np.load(out)["K"][0, 0] == pytest.approx(540 / np.tan(np.radians(35)))
