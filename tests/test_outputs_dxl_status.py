@@ -8,18 +8,20 @@ error bits."""
 
 import os
 import select
+import struct
 import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from mocapd.daemon.config import OutputConfig
 from mocapd.daemon.sinks import HardwareSink
-from mocapd.drivers.outputs import dynamixel
-from mocapd.drivers.outputs.hardware import make_driver
+from mocapd.drivers.outputs import dynamixel, hardware
+from mocapd.drivers.outputs.hardware import RETURN_DELAY_S, make_driver
 from mocapd.drivers.outputs.retarget import Retargeter
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -224,43 +226,118 @@ def test_status_reads_off_sends_only(bus):
 
 
 class WireSpeedServoBus(FakeServoBus):
-    """Replies as a real chain does at ``baud``: each status packet after the 500 us factory
-    return delay and at 10 bits a byte on the wire, one servo after the other."""
+    """A chain that answers at ``baud`` on a simulated clock it shares with the driver (put in
+    place of ``hardware.time``): a Sync Read is on the wire for its own bytes' time (10 bits a
+    byte), then each servo in turn answers after the 500 us factory return delay, its status
+    packet on the wire for its bytes' time.
+
+    Nothing here sleeps or runs in a thread (a starved thread answered late on a loaded machine,
+    and the test measured the scheduler): the clock moves only when the driver sleeps, or a tick's
+    ``dt`` passes (:meth:`sleep`). Before it moves, every byte the driver wrote is read and
+    handled (a Sync Read's replies are scheduled from the time it was sent), and after it moves,
+    every reply due by the new time is in the port's input queue, waited for in real time. So a
+    reply comes exactly when the wire would deliver it, however late the process runs."""
 
     def __init__(self, ids, baud):
         self.byte_s = 10.0 / baud
+        self.now = 0.0
+        self.sent = lambda: 0  # the driver's bytes written so far (set once the driver exists)
+        self.received = 0
+        self.replies: list[tuple[float, bytes]] = []  # (due time, status packet), in order
+        self._rx = b""
         super().__init__(ids)
 
+    def run(self):  # no thread: the clock drives the chain
+        return
+
+    # the clock: hardware.time's monotonic and sleep
+    def monotonic(self):
+        return self.now
+
+    def sleep(self, dt):
+        self._take_what_was_written()
+        self.now += max(dt, 0.0)
+        self._deliver_due_replies()
+
+    def _take_what_was_written(self, limit_s=10.0):
+        end = time.monotonic() + limit_s
+        while self.received < self.sent():
+            assert time.monotonic() < end, f"the driver's bytes did not reach the fake ({self.received}/{self.sent()})"
+            if select.select([self.master], [], [], 0.05)[0]:
+                data = os.read(self.master, 4096)
+                self.received += len(data)
+                self._rx += data
+        pkts, self._rx = dynamixel.split_packets(self._rx)
+        for _, inst, p in pkts:
+            self._handle(inst, p)
+
+    def _deliver_due_replies(self, limit_s=10.0):
+        due = [pkt for t, pkt in self.replies if t <= self.now]
+        if not due:
+            return
+        self.replies = self.replies[len(due):]
+        queued = _input_queue(self._slave)
+        os.write(self.master, b"".join(due))
+        end = time.monotonic() + limit_s
+        while _input_queue(self._slave) < queued + sum(map(len, due)):  # the pty passes bytes on in a worker
+            assert time.monotonic() < end, "the replies did not reach the port's input queue"
+            time.sleep(0.0005)
+
     def _handle(self, inst, p):
-        if inst != dynamixel.SYNC_READ or int.from_bytes(p[:2], "little") == 132:  # (positions: as the base)
+        if inst != dynamixel.SYNC_READ:
             return super()._handle(inst, p)
-        self.sync_reads += 1
-        n = int.from_bytes(p[2:4], "little")
-        for i in p[4:]:
-            pkt = dynamixel.status(i, 0, bytes(n))
-            time.sleep(500e-6 + len(pkt) * self.byte_s)
-            os.write(self.master, pkt)
+        addr, n, ids = int.from_bytes(p[:2], "little"), int.from_bytes(p[2:4], "little"), list(p[4:])
+        if addr == 132:
+            self.position_reads += 1
+        else:
+            self.sync_reads += 1
+        t = self.now + len(dynamixel.sync_read(addr, n, ids)) * self.byte_s  # the request itself on the wire
+        for i in ids:
+            if i not in self.present or i in self.silent:
+                continue
+            data = self.present[i].to_bytes(4, "little", signed=True) if addr == 132 else bytes(n)
+            pkt = dynamixel.status(i, 0, data)
+            t += RETURN_DELAY_S + len(pkt) * self.byte_s
+            self.replies.append((t, pkt))
 
 
-def test_status_reads_wait_for_the_replies_at_the_factory_baud_rate():
-    """Six servos at 57600 baud need ~16 ms to answer a Sync Read: the driver waits for them
-    (not the 10 ms of status_timeout_ms) and counts every reply to this read, not late ones of
-    the last (those were taken as current, and the next command went out into the replies)."""
+def _input_queue(fd):
+    """Bytes waiting in a tty's input queue (what pyserial's in_waiting reads)."""
+    import fcntl
+    import termios
+
+    return struct.unpack("I", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+
+
+def test_status_reads_wait_for_the_replies_at_the_factory_baud_rate(monkeypatch):
+    """Six servos at 57600 baud need 19 ms to answer a Sync Read (its own 3.5 ms on the wire,
+    then 6 x 2.6 ms): the driver waits for them (not the 10 ms of status_timeout_ms) and counts
+    every reply to this read, not late ones of the last (those were taken as current, and the
+    next command went out into the replies). On the chain's simulated clock (the driver's
+    too): the replies come when the wire would deliver them, whatever the machine's load."""
     ids = [1, 2, 3, 4, 5, 6]
     bus = WireSpeedServoBus(ids, 57600)
     cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=57600, channels=channels("dynamixel", 6),
                        ramp_s=0.1, status_period_s=0.2)  # status_timeout_ms: the default 10 ms
     s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+    bus.sent = lambda: s.driver.link.bytes_sent
+    monkeypatch.setattr(hardware, "time", SimpleNamespace(monotonic=bus.monotonic, sleep=bus.sleep))
     try:
         assert s.driver.status_wait_s(6) == pytest.approx(1.5 * (200 / 57600 + 6 * (120 / 57600 + 500e-6)) + 5e-3)
-        t = 0.0
+        t, dt = 0.0, 0.01
         for _ in range(4):  # four reads, each answered in full before the sink goes on
             reads = bus.sync_reads
-            t = run(s, t, 0.2)
-            assert wait_for(lambda r=reads: bus.sync_reads == r + 1)
+            for _ in range(20):  # 0.2 s of ticks, each tick's dt passing on the chain's clock too
+                s.submit(make_pose(np.full((24, 3), 0.3)))
+                s._tick(t)
+                bus.sleep(dt)
+                t += dt
+            assert bus.sync_reads == reads + 1
             assert s.driver._misses == dict.fromkeys(ids, 0), s.driver._misses
-        assert s.stats()["errors"] == 0 and s.stats()["connected"]
+        assert bus.position_reads == 1 and s.positions_read == 6  # at the connection, at the same wire speed
+        assert s.stats()["errors"] == 0 and s.stats()["connected"], s.last_error
     finally:
+        monkeypatch.undo()
         s._shutdown(0.1)
         bus.close()
 
