@@ -243,7 +243,7 @@ class WireSpeedServoBus(FakeServoBus):
         self.now = 0.0
         self.sent = lambda: 0  # the driver's bytes written so far (set once the driver exists)
         self.received = 0
-        self.replies: list[tuple[float, bytes]] = []  # (due time, status packet), in order
+        self.replies: list[tuple[float, bytes]] = []  # (due time, status packet)
         self._rx = b""
         super().__init__(ids)
 
@@ -272,10 +272,10 @@ class WireSpeedServoBus(FakeServoBus):
             self._handle(inst, p)
 
     def _deliver_due_replies(self, limit_s=10.0):
-        due = [pkt for t, pkt in self.replies if t <= self.now]
+        due = [pkt for t, pkt in sorted(self.replies, key=lambda r: r[0]) if t <= self.now]
         if not due:
             return
-        self.replies = self.replies[len(due):]
+        self.replies = [r for r in self.replies if r[0] > self.now]
         queued = _input_queue(self._slave)
         os.write(self.master, b"".join(due))
         end = time.monotonic() + limit_s
@@ -288,17 +288,33 @@ class WireSpeedServoBus(FakeServoBus):
             return super()._handle(inst, p)
         addr, n, ids = int.from_bytes(p[:2], "little"), int.from_bytes(p[2:4], "little"), list(p[4:])
         if addr == 132:
-            self.position_reads += 1
+            k, self.position_reads = self.position_reads, self.position_reads + 1
         else:
-            self.sync_reads += 1
+            k, self.sync_reads = self.sync_reads, self.sync_reads + 1
         t = self.now + len(dynamixel.sync_read(addr, n, ids)) * self.byte_s  # the request itself on the wire
         for i in ids:
-            if i not in self.present or i in self.silent:
-                continue
-            data = self.present[i].to_bytes(4, "little", signed=True) if addr == 132 else bytes(n)
-            pkt = dynamixel.status(i, 0, data)
-            t += RETURN_DELAY_S + len(pkt) * self.byte_s
-            self.replies.append((t, pkt))
+            if (r := self.reply(k, i, addr, n)) is not None:
+                pkt, late_s = r
+                t += RETURN_DELAY_S + late_s + len(pkt) * self.byte_s
+                self.replies.append((t, pkt))
+
+    def reply(self, read_no, i, addr, n):
+        """Servo ``i``'s answer to Sync Read number ``read_no`` (0, 1, ...; Present Position reads
+        counted apart) of ``n`` bytes at ``addr``: (status packet, seconds it answers later than
+        the wire allows), or None: silent. As the base chain: where it is, its error bits."""
+        if i not in self.present or i in self.silent:
+            return None
+        if addr == 132:
+            return dynamixel.status(i, 0, self.present[i].to_bytes(4, "little", signed=True)), 0.0
+        alert = dynamixel.ALERT if self.hw_error[i] else 0
+        return dynamixel.status(i, alert, bytes([self.hw_error[i]]) + bytes(n - 1)), 0.0
+
+
+def on_the_chains_clock(monkeypatch, bus, driver):
+    """``driver`` reads ``bus``'s simulated clock (``hardware.time``), and the bus takes in what
+    the driver wrote before the clock moves on."""
+    bus.sent = lambda: driver.link.bytes_sent
+    monkeypatch.setattr(hardware, "time", SimpleNamespace(monotonic=bus.monotonic, sleep=bus.sleep))
 
 
 def _input_queue(fd):
@@ -320,8 +336,7 @@ def test_status_reads_wait_for_the_replies_at_the_factory_baud_rate(monkeypatch)
     cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=57600, channels=channels("dynamixel", 6),
                        ramp_s=0.1, status_period_s=0.2)  # status_timeout_ms: the default 10 ms
     s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
-    bus.sent = lambda: s.driver.link.bytes_sent
-    monkeypatch.setattr(hardware, "time", SimpleNamespace(monotonic=bus.monotonic, sleep=bus.sleep))
+    on_the_chains_clock(monkeypatch, bus, s.driver)
     try:
         assert s.driver.status_wait_s(6) == pytest.approx(1.5 * (200 / 57600 + 6 * (120 / 57600 + 500e-6)) + 5e-3)
         t, dt = 0.0, 0.01

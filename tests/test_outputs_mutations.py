@@ -240,46 +240,46 @@ def test_odrive_idle_frames_on_estop_match_the_cansimple_layout(request):
 
 # ------------------------------------------------------- Dynamixel health
 class ScriptedServoBus:
-    """The project's fake servo chain (tests/test_outputs_dxl_status.py) answering each Sync Read
-    by a script: ``plan(read_no, id)`` -> None (silent) or (error byte, hardware error byte)."""
+    """The project's fake servo chain at wire speed on its simulated clock (WireSpeedServoBus in
+    tests/test_outputs_dxl_status.py: no thread to be starved on a loaded machine) answering each
+    Sync Read by a script: ``plan(read_no, id)`` -> None (silent) or (error byte, hardware error
+    byte[, seconds it answers later than the wire allows])."""
 
     def __new__(cls, ids, plan):
-        from test_outputs_dxl_status import FakeServoBus
+        from test_outputs_dxl_status import WireSpeedServoBus
 
-        class Bus(FakeServoBus):
-            def _handle(self, inst, p):
-                import os
+        from mocapd.drivers.outputs import dynamixel
 
-                from mocapd.drivers.outputs import dynamixel
+        class Bus(WireSpeedServoBus):
+            def reply(self, k, i, addr, n):
+                if addr != dynamixel.HARDWARE_ERROR_ADDRESS:
+                    return super().reply(k, i, addr, n)
+                a = plan(k, i)
+                return None if a is None else (dynamixel.status(i, a[0], bytes([a[1]])), (*a, 0.0)[2])
 
-                if inst != dynamixel.SYNC_READ:
-                    return super()._handle(inst, p)
-                k, self.sync_reads = self.sync_reads, self.sync_reads + 1
-                for i in p[4:]:
-                    a = plan(k, i)
-                    if a is not None:
-                        os.write(self.master, dynamixel.status(i, a[0], bytes([a[1]])))
-
-        return Bus(ids)
+        return Bus(ids, 1_000_000)
 
 
-def dxl_driver(port, **kw):
-    # the status wait generous (0.2 s, the most the schema takes): the fake answers from a thread on 2 shared cores
-    cfg = OutputConfig(kind="dynamixel", port=port, baudrate=1_000_000, channels=channels("dynamixel", 3),
-                       status_period_s=0.5, status_timeout_ms=200.0, **kw)
+def dxl_driver(bus, monkeypatch, **kw):
+    """A driver on ``bus`` and its simulated clock (the status wait: the default 10 ms of it)."""
+    from test_outputs_dxl_status import on_the_chains_clock
+
+    cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=1_000_000, channels=channels("dynamixel", 3),
+                       status_period_s=0.5, **kw)
     d = make_driver(cfg)
+    on_the_chains_clock(monkeypatch, bus, d)
     d.open()
     return d
 
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pseudo-terminal")
-def test_a_servo_that_answers_between_silences_is_not_counted_silent_in_a_row():
+def test_a_servo_that_answers_between_silences_is_not_counted_silent_in_a_row(monkeypatch):
     """status_misses (3) counts silent reads IN A ROW: an answer resets the count. Servo 3 silent,
     silent, answers, silent, silent: no fault; then one more silent read is the third in a row."""
     from mocapd.daemon.errors import DeviceIOError
 
     bus = ScriptedServoBus([1, 2, 3], lambda k, i: None if i == 3 and k in (0, 1, 3, 4, 5) else (0, 0))
-    d = dxl_driver(bus.port, status_misses=3)
+    d = dxl_driver(bus, monkeypatch, status_misses=3)
     try:
         for k in range(5):
             d.poll_status(0.5 * k)
@@ -293,14 +293,14 @@ def test_a_servo_that_answers_between_silences_is_not_counted_silent_in_a_row():
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pseudo-terminal")
 @pytest.mark.parametrize("err,name", [(0x07, "access error"), (0x01, "result fail"), (0x02, "instruction error")])
-def test_a_status_packet_error_on_the_health_read_is_a_fault(err, name):
+def test_a_status_packet_error_on_the_health_read_is_a_fault(err, name, monkeypatch):
     """A servo that answers the Hardware Error Status read with an error in its status packet
     (Protocol 2.0 Error field: 7 access error, e.g. a series without address 70) has not told
     us its health: a device fault, not a healthy servo."""
     from mocapd.daemon.errors import DeviceIOError
 
     bus = ScriptedServoBus([1, 2, 3], lambda k, i: (err, 0) if i == 2 else (0, 0))
-    d = dxl_driver(bus.port)
+    d = dxl_driver(bus, monkeypatch)
     try:
         with pytest.raises(DeviceIOError, match=f"id 2: status {name}"):
             d.poll_status(0.0)
@@ -310,41 +310,24 @@ def test_a_status_packet_error_on_the_health_read_is_a_fault(err, name):
 
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pseudo-terminal")
-def test_a_reply_that_comes_after_the_wait_is_not_the_answer_to_the_next_read():
+def test_a_reply_that_comes_after_the_wait_is_not_the_answer_to_the_next_read(monkeypatch):
     """Servo 3 always answers 0.3 s late, after the driver has stopped waiting (0.1 s): each read
     finds it silent, and the third read in a row is a fault. Its late reply must be dropped
-    before the next read, not taken as that read's answer (docs/outputs.md)."""
-    import time
-
-    from test_outputs_dxl_status import FakeServoBus
-
+    before the next read, not taken as that read's answer (docs/outputs.md). (On the chain's
+    simulated clock: the late reply is in the port's input queue 0.2 s before the next read,
+    however late a loaded machine runs the test; servos 1 and 2 always within the wait.)"""
     from mocapd.daemon.errors import DeviceIOError
-    from mocapd.drivers.outputs import dynamixel
 
-    class LateBus(FakeServoBus):
-        def _handle(self, inst, p):
-            import os
-
-            if inst != dynamixel.SYNC_READ:
-                return super()._handle(inst, p)
-            self.sync_reads += 1
-            for i in (1, 2):
-                os.write(self.master, dynamixel.status(i, 0, b"\x00"))
-            time.sleep(0.3)
-            os.write(self.master, dynamixel.status(3, 0, b"\x00"))
-
-    bus = LateBus([1, 2, 3])
-    cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=1_000_000, channels=channels("dynamixel", 3),
-                       status_period_s=0.5, status_timeout_ms=100.0, status_misses=3)
-    d = make_driver(cfg)
-    d.open()
+    bus = ScriptedServoBus([1, 2, 3], lambda k, i: (0, 0, 0.3) if i == 3 else (0, 0))
+    d = dxl_driver(bus, monkeypatch, status_timeout_ms=100.0, status_misses=3)
     try:
         for k in range(2):
             d.poll_status(0.5 * k)
-            time.sleep(0.5)  # the late reply is in the buffer before the next read
+            bus.sleep(0.5)  # the late reply is in the buffer before the next read
         assert d._misses[3] == 2 and d._misses[1] == 0
         with pytest.raises(DeviceIOError, match="id 3: no status reply to 3 reads in a row"):
             d.poll_status(1.0)
+        assert bus.sync_reads == 3
     finally:
         d.close()
         bus.close()
