@@ -283,6 +283,10 @@ class HardwareSink(Sink):
         self.last_command: np.ndarray | None = None
         self._fault_since: float | None = None  # first tick of a run of failing ticks
         self.positions_read = 0  # channels whose position the last (re)connect or clear read back
+        # a run of link faults (from the first loss or failed connect until a connection has run
+        # clean, when the back-off resets): each of its lines is logged at its level once, its
+        # repeats at debug; the end of the run is one line
+        self._fault_run: dict | None = None
         b = driver.budget()
         self.budget = b
         if not b.fits:
@@ -312,7 +316,8 @@ class HardwareSink(Sink):
         except (DeviceError, OSError) as e:
             self._error(e)
             self.driver.close()
-            log.warning("output %s: %s; retry in %.1f s", self.name, e, self._backoff)
+            self._run_log(now, ("retry", type(e)), logging.WARNING, "output %s: %s; retry in %.1f s",
+                          self.name, e, self._backoff)
             self._retry_later(now)
             return
         except Exception as e:  # not a device fault (a bug, a value a library refuses): reported
@@ -332,7 +337,7 @@ class HardwareSink(Sink):
             self.driver.close()
             return
         if self.reconnects or self.sent:
-            log.info("output %s: reconnected", self.name)
+            self._run_log(None, ("reconnected",), logging.INFO, "output %s: reconnected", self.name)
         # the backoff resets once the link has carried commands for a second: a device that opens
         # and then faults at once is retried ever more slowly
         self.connected, self._connected_at = True, now
@@ -372,8 +377,9 @@ class HardwareSink(Sink):
         if not ok.all():
             bad = ", ".join(f"{names[k]} ({'no reading' if not np.isfinite(pos[k]) else f'{pos[k]:g}'})"
                             for k in np.flatnonzero(~ok))
-            log.warning("output %s: no valid position from %s: starting from the %s there", self.name, bad,
-                        "neutral" if fallback is None else "last command")  # fmt: skip
+            self._run_log(None, ("no position", bad), logging.WARNING,
+                          "output %s: no valid position from %s: starting from the %s there", self.name, bad,
+                          "neutral" if fallback is None else "last command")  # fmt: skip
         out = np.where(ok, pos, base)
         lo, hi = self.retarget.lo, self.retarget.hi
         beyond = ok & ((out < lo) | (out > hi))
@@ -382,9 +388,25 @@ class HardwareSink(Sink):
                         ", ".join(f"{names[k]} at {out[k]:g}" for k in np.flatnonzero(beyond)))  # fmt: skip
         return out
 
+    def _run_log(self, now: float | None, key: tuple, level: int, msg: str, *args) -> None:
+        """Log a line of a link fault run (``now``: a fault, which starts a run; None: only
+        within one): at ``level`` the first time in the run, at debug after that. A device that
+        faults again at every reconnect (an ODrive with no node on the bus: every ~6 s) wrote
+        its fault, its reconnect and its start point again each time, for as long as it lasted."""
+        run = self._fault_run
+        if run is None and now is not None:
+            run = self._fault_run = {"since": now, "faults": 0, "logged": set()}
+        if run is not None:
+            run["faults"] += now is not None
+            if key in run["logged"]:
+                level = logging.DEBUG
+            run["logged"].add(key)
+        log.log(level, msg, *args)
+
     def _lost(self, e: Exception, now: float) -> None:
         self._error(e)
-        log.warning("output %s: %s; reconnecting in %.1f s (other sinks carry on)", self.name, e, self._backoff)
+        self._run_log(now, ("lost", type(e)), logging.WARNING,
+                      "output %s: %s; reconnecting in %.1f s (other sinks carry on)", self.name, e, self._backoff)
         self.driver.close()
         self.connected = False
         self._retry_later(now)
@@ -464,6 +486,10 @@ class HardwareSink(Sink):
             # every ~1.6 s, for ever, at the 0.1 s back-off)
             if now - self._connected_at >= max(1.0, 2.0 * self.driver.fault_detect_s()):
                 self._backoff = 0.1
+                if (run := self._fault_run) is not None:
+                    self._fault_run = None
+                    log.info("output %s: link healthy again after %.1f s (%d fault(s); the repeats logged at debug)",
+                             self.name, now - run["since"], run["faults"])  # fmt: skip
             self._rate.tick(now)
         except DeviceError as e:
             self._lost(e, now)

@@ -154,3 +154,27 @@ def test_e_stop_idles_the_nodes_without_a_state_fault(rig):
     st = sink.stats()
     assert st["errors"] == 0 and st["connected"]
     assert set(fake.state.values()) == {odrive.AXIS_STATE_IDLE}
+
+
+def test_a_node_that_stays_silent_logs_its_fault_once_not_at_every_reconnect(rig, caplog):
+    """An ODrive with no node on the bus faults again ~1 s after every reconnect (no heartbeat),
+    for as long as nobody fixes it. Each cycle logged its fault, its reconnect and its start
+    point again (soak: 3 lines every ~6 s, ~1800 an hour per output); now a run of faults logs
+    each line once (the repeats at debug, counted in errors), and its end one line."""
+    import logging
+
+    sink, fake = rig(n=1, answer=[])
+    with caplog.at_level(logging.INFO, logger="mocapd.daemon.sinks"):
+        t = run(sink, fake, 0.0, 60.0, pump_every=5)
+        lines = [r for r in caplog.records if r.levelno >= logging.INFO]
+        assert sink.errors >= 8, sink.errors  # it kept failing and retrying
+        assert len(lines) <= 4, [r.getMessage() for r in lines]
+        fake.answer.add(sorted(fake.state)[0])  # the node is powered
+        t = run(sink, fake, t, 10.0, pump_every=5)
+        assert sink.connected
+        ends = [r.getMessage() for r in caplog.records if "healthy again" in r.getMessage()]
+        assert len(ends) == 1 and f"({sink.errors} fault(s)" in ends[0], ends
+        caplog.clear()
+        fake.answer.clear()  # a new run of faults is logged again
+        run(sink, fake, t, 3.0, pump_every=5)
+        assert any(r.levelno == logging.WARNING and "no heartbeat" in r.getMessage() for r in caplog.records)
