@@ -79,6 +79,20 @@ class JournalFormatter(logging.Formatter):
         return s
 
 
+#: libraries that log a line per client at INFO: websockets writes "connection open" and
+#: "connection closed" for every WebSocket client and a line for every HTTP answer (the preview
+#: page, /ws refusals); a client reconnecting every second was 2 lines a second, most of the
+#: daemon's log (a soak: 70 % of it). Below the daemon's level they show at debug only.
+CHATTY_LOGGERS = ("websockets",)
+
+
+def set_log_level(level: int) -> None:
+    """The daemon's log level; :data:`CHATTY_LOGGERS` at warning or above unless it is debug."""
+    logging.getLogger().setLevel(level)
+    for name in CHATTY_LOGGERS:
+        logging.getLogger(name).setLevel(logging.NOTSET if level <= logging.DEBUG else max(level, logging.WARNING))
+
+
 def setup_service_logging(level: str = "info", verbose: bool = False) -> None:
     h = logging.StreamHandler(sys.stderr)
     h.setFormatter(JournalFormatter(bool(os.environ.get("JOURNAL_STREAM"))))
@@ -86,7 +100,7 @@ def setup_service_logging(level: str = "info", verbose: bool = False) -> None:
     for old in list(root.handlers):
         root.removeHandler(old)
     root.addHandler(h)
-    root.setLevel(logging.DEBUG if verbose else getattr(logging, level.upper(), logging.INFO))
+    set_log_level(logging.DEBUG if verbose else getattr(logging, level.upper(), logging.INFO))
 
 
 def release_freed_memory() -> bool:
@@ -362,7 +376,7 @@ class Service:
         self.cfg = load_config(self.config_path, check_files=True)  # (at least one camera, too)
         self._endpoint_cfg = self.cfg
         if logging.getLogger().level != logging.DEBUG:
-            logging.getLogger().setLevel(getattr(logging, self.cfg.daemon.log_level.upper()))
+            set_log_level(getattr(logging, self.cfg.daemon.log_level.upper()))
         # the control socket first: a daemon that another one already serves here refuses before
         # it opens a port or a device (both would drive the actuators, one e-stop reaching one)
         self._start_control()

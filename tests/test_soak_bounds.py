@@ -176,3 +176,46 @@ def test_the_heap_before_start_up_is_frozen_until_the_shutdown(tmp_path, monkeyp
     finally:
         svc.shutdown()
     assert gc.get_freeze_count() == 0
+
+
+def test_websocket_clients_coming_and_going_do_not_fill_the_daemon_log(tmp_path, monkeypatch):
+    """websockets logs every client's "connection open" and "connection closed" at INFO: a client
+    that reconnects every second (the soak's) was 2 lines a second, 70 % of the daemon's log.
+    At the daemon's info level they stay out; its debug level shows them."""
+    import logging
+
+    from websockets.sync.client import connect
+
+    from mocapd.daemon.service import setup_service_logging
+
+    root = logging.getLogger()
+    saved = (list(root.handlers), root.level, logging.getLogger("websockets").level)
+    lines: list[logging.LogRecord] = []
+
+    class Count(logging.Handler):
+        def emit(self, record):
+            lines.append(record)
+
+    try:
+        for level, verbose in (("info", False), ("info", True)):
+            setup_service_logging(level, verbose)
+            root.addHandler(Count())
+            (s,) = build_sinks([OutputConfig(kind="websocket", tcp_port=0)])
+            s.start()
+            try:
+                assert s.wait_ready()
+                lines.clear()
+                for _ in range(20):
+                    with connect(f"ws://127.0.0.1:{s.port}/", open_timeout=5):
+                        pass
+            finally:
+                s.stop(1.0)
+            from_ws = [r for r in lines if r.name.startswith("websockets") and r.levelno >= logging.INFO]
+            if verbose:
+                assert len(from_ws) >= 40  # debug: each one is there
+            else:
+                assert not from_ws, [r.getMessage() for r in from_ws[:5]]
+    finally:
+        root.handlers[:] = saved[0]
+        root.setLevel(saved[1])
+        logging.getLogger("websockets").setLevel(saved[2])
