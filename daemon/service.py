@@ -103,6 +103,30 @@ def setup_service_logging(level: str = "info", verbose: bool = False) -> None:
     set_log_level(logging.DEBUG if verbose else getattr(logging, level.upper(), logging.INFO))
 
 
+#: glibc malloc arenas the daemon allocates from (``M_ARENA_MAX``; its default is 8 per core).
+#: Every pipeline a reload builds runs in new threads, and glibc gives a thread that finds the
+#: arenas busy one more arena; what the replaced pipeline freed there stays mapped in pieces
+#: that ``malloc_trim`` cannot return (frames and buffers, above the mmap threshold that glibc
+#: raises as they are freed). Soak, in-process, 30 reloads 2 s apart: RSS 396 to 513 MiB, still
+#: rising; with 2 arenas 390 to 398-408, flat. ``MALLOC_ARENA_MAX`` in the environment is left as it is.
+MALLOC_ARENAS = 2
+_M_ARENA_MAX = -8  # mallopt's parameter number (malloc.h)
+
+
+def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas at ``n`` for the arenas made from now on (the daemon calls it
+    before its first pipeline); False where there is no glibc or ``MALLOC_ARENA_MAX`` is set."""
+    import ctypes
+
+    if os.environ.get("MALLOC_ARENA_MAX"):
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    return bool(mallopt(_M_ARENA_MAX, int(n)))
+
+
 def release_freed_memory() -> bool:
     """Collect the cycles a replaced pipeline left and hand the heap the C allocator then holds
     free back to the OS (glibc's ``malloc_trim``; False where there is none). A reload frees a
@@ -374,6 +398,7 @@ class Service:
         """Load and validate the config (ConfigError names the key), start
         metrics, preview and the pipeline. READY=1 comes later, with the first frame."""
         self.cfg = load_config(self.config_path, check_files=True)  # (at least one camera, too)
+        limit_malloc_arenas()  # before the pipeline's threads: see MALLOC_ARENAS
         self._endpoint_cfg = self.cfg
         if logging.getLogger().level != logging.DEBUG:
             set_log_level(getattr(logging, self.cfg.daemon.log_level.upper()))

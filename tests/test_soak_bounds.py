@@ -219,3 +219,68 @@ def test_websocket_clients_coming_and_going_do_not_fill_the_daemon_log(tmp_path,
         root.handlers[:] = saved[0]
         root.setLevel(saved[1])
         logging.getLogger("websockets").setLevel(saved[2])
+
+
+def test_the_daemon_caps_glibc_malloc_arenas_before_its_threads(tmp_path):
+    """Each pipeline a reload builds runs in new threads, and glibc gave each new thread an arena
+    of its own (up to 8 per core); what a replaced pipeline freed there stayed mapped in
+    pieces malloc_trim cannot return (in-process, 30 reloads: RSS 396 to 513 MiB and rising;
+    2 arenas: 390 to ~400, flat). After the start-up, threads share at most MALLOC_ARENAS (2) arenas
+    (glibc's malloc_info lists one heap per arena)."""
+    import subprocess
+
+    if not Path("/proc/self/status").exists():
+        import pytest
+
+        pytest.skip("needs glibc")
+    cfg = tmp_path / "m.toml"
+    cfg.write_text(CFG)
+    script = r"""
+import ctypes, os, sys, threading
+sys.path.insert(0, sys.argv[2])
+from daemon_fakes import FakeRig, FakeSink, make_components
+from mocapd.daemon.service import Service
+
+libc = ctypes.CDLL(None)
+libc.fopen.restype = ctypes.c_void_p
+libc.fopen.argtypes = [ctypes.c_char_p, ctypes.c_char_p]
+libc.malloc_info.argtypes = [ctypes.c_int, ctypes.c_void_p]
+libc.fclose.argtypes = [ctypes.c_void_p]
+libc.malloc.restype = ctypes.c_void_p
+libc.free.argtypes = [ctypes.c_void_p]
+
+def arenas():
+    path = os.path.join(sys.argv[3], "mi.xml")
+    fp = libc.fopen(path.encode(), b"w")
+    libc.malloc_info(0, fp)
+    libc.fclose(fp)
+    return open(path).read().count("<heap nr=")
+
+svc = Service(sys.argv[1], make_components(FakeRig(fps=50), [FakeSink()]), exit_when_done=False)
+svc.startup()
+try:
+    n = 12
+    barrier = threading.Barrier(n + 1)
+    def work():
+        p = libc.malloc(200000)
+        barrier.wait()
+        barrier.wait()
+        libc.free(p)
+    ts = [threading.Thread(target=work) for _ in range(n)]
+    for t in ts:
+        t.start()
+    barrier.wait()
+    got = arenas()
+    barrier.wait()
+    for t in ts:
+        t.join()
+finally:
+    svc.shutdown()
+print(got)
+sys.exit(0 if got <= 2 else 1)  # (MALLOC_ARENAS)
+"""
+    env = {k: v for k, v in __import__("os").environ.items() if k != "MALLOC_ARENA_MAX"}
+    env["MOCAPD_RUNTIME_DIR"] = str(tmp_path / "run")
+    r = subprocess.run([sys.executable, "-c", script, str(cfg), str(Path(__file__).parent), str(tmp_path)],
+                       capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, f"arenas: {r.stdout} {r.stderr[-2000:]}"
