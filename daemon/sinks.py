@@ -488,8 +488,9 @@ class HardwareSink(Sink):
                 self._backoff = 0.1
                 if (run := self._fault_run) is not None:
                     self._fault_run = None
-                    log.info("output %s: link healthy again after %.1f s (%d fault(s); the repeats logged at debug)",
-                             self.name, now - run["since"], run["faults"])  # fmt: skip
+                    if run["faults"] > 1:  # (one fault: its "reconnected" said it all)
+                        log.info("output %s: link healthy again after %.1f s (%d fault(s); the repeats logged at debug)",
+                                 self.name, now - run["since"], run["faults"])  # fmt: skip
             self._rate.tick(now)
         except DeviceError as e:
             self._lost(e, now)

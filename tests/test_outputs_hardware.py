@@ -969,3 +969,24 @@ def test_a_dbc_message_longer_than_a_classic_can_frame_is_a_config_error(tmp_pat
                        channels=chans)
     with pytest.raises(ConfigError, match="JointCmd.*(12-byte|CAN FD) frame"):
         make_driver(cfg, config_dir=tmp_path)
+
+
+def test_a_single_port_loss_logs_its_fault_and_reconnect_and_no_more(caplog):
+    """One fault, one reconnect, then a clean link: two lines (a "healthy again" line is for a
+    run of faults whose repeats were logged at debug; a loop:// Maestro that fills its buffer
+    every ~20 s wrote it as a fourth line each time)."""
+    s = hw_sink("maestro", 2)
+    with caplog.at_level(logging.INFO, logger="mocapd.daemon.sinks"):
+        s._tick(0.0)
+        s.driver.link.serial.close()
+        t = 0.01
+        s._tick(t)
+        assert not s.connected
+        while t < 3.0:
+            t += 0.01
+            s.submit(make_pose(np.zeros((24, 3))))
+            s._tick(t)
+    msgs = [r.getMessage() for r in caplog.records if r.levelno >= logging.INFO]
+    assert s.connected and s.errors == 1
+    assert sum("reconnecting in" in m for m in msgs) == 1 and sum("reconnected" in m for m in msgs) == 1
+    assert not any("healthy again" in m for m in msgs), msgs
