@@ -79,6 +79,20 @@ class JournalFormatter(logging.Formatter):
         return s
 
 
+#: libraries that log a line per client at INFO: websockets writes "connection open" and
+#: "connection closed" for every WebSocket client and a line for every HTTP answer (the preview
+#: page, /ws refusals); a client reconnecting every second was 2 lines a second, most of the
+#: daemon's log (a soak: 70 % of it). Below the daemon's level they show at debug only.
+CHATTY_LOGGERS = ("websockets",)
+
+
+def set_log_level(level: int) -> None:
+    """The daemon's log level; :data:`CHATTY_LOGGERS` at warning or above unless it is debug."""
+    logging.getLogger().setLevel(level)
+    for name in CHATTY_LOGGERS:
+        logging.getLogger(name).setLevel(logging.NOTSET if level <= logging.DEBUG else max(level, logging.WARNING))
+
+
 def setup_service_logging(level: str = "info", verbose: bool = False) -> None:
     h = logging.StreamHandler(sys.stderr)
     h.setFormatter(JournalFormatter(bool(os.environ.get("JOURNAL_STREAM"))))
@@ -86,7 +100,31 @@ def setup_service_logging(level: str = "info", verbose: bool = False) -> None:
     for old in list(root.handlers):
         root.removeHandler(old)
     root.addHandler(h)
-    root.setLevel(logging.DEBUG if verbose else getattr(logging, level.upper(), logging.INFO))
+    set_log_level(logging.DEBUG if verbose else getattr(logging, level.upper(), logging.INFO))
+
+
+#: glibc malloc arenas the daemon allocates from (``M_ARENA_MAX``; its default is 8 per core).
+#: Every pipeline a reload builds runs in new threads, and glibc gives a thread that finds the
+#: arenas busy one more arena; what the replaced pipeline freed there stays mapped in pieces
+#: that ``malloc_trim`` cannot return (frames and buffers, above the mmap threshold that glibc
+#: raises as they are freed). Soak, in-process, 30 reloads 2 s apart: RSS 396 to 513 MiB, still
+#: rising; with 2 arenas 390 to 398-408, flat. ``MALLOC_ARENA_MAX`` in the environment is left as it is.
+MALLOC_ARENAS = 2
+_M_ARENA_MAX = -8  # mallopt's parameter number (malloc.h)
+
+
+def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas at ``n`` for the arenas made from now on (the daemon calls it
+    before its first pipeline); False where there is no glibc or ``MALLOC_ARENA_MAX`` is set."""
+    import ctypes
+
+    if os.environ.get("MALLOC_ARENA_MAX"):
+        return False
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    return bool(mallopt(_M_ARENA_MAX, int(n)))
 
 
 def release_freed_memory() -> bool:
@@ -360,9 +398,10 @@ class Service:
         """Load and validate the config (ConfigError names the key), start
         metrics, preview and the pipeline. READY=1 comes later, with the first frame."""
         self.cfg = load_config(self.config_path, check_files=True)  # (at least one camera, too)
+        limit_malloc_arenas()  # before the pipeline's threads: see MALLOC_ARENAS
         self._endpoint_cfg = self.cfg
         if logging.getLogger().level != logging.DEBUG:
-            logging.getLogger().setLevel(getattr(logging, self.cfg.daemon.log_level.upper()))
+            set_log_level(getattr(logging, self.cfg.daemon.log_level.upper()))
         # the control socket first: a daemon that another one already serves here refuses before
         # it opens a port or a device (both would drive the actuators, one e-stop reaching one)
         self._start_control()
