@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
 
 from mocapd.fitting.anerf.encoding import SkeletonEncoder, cutoff, positional_encoding, tau_schedule  # noqa: E402
 from mocapd.fitting.anerf.fk import (  # noqa: E402

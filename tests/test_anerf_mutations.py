@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
 
 from mocapd.fitting.anerf.encoding import SkeletonEncoder  # noqa: E402
 from mocapd.fitting.anerf.losses import acceleration_prior, photometric_l1, psnr  # noqa: E402

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
 
 from tests.scripts import load_script  # noqa: E402
 

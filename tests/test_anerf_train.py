@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+torch = pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
 
 from mocapd.fitting.anerf.toy import make_toy_scene  # noqa: E402
 from mocapd.fitting.anerf.trainer import PRESETS, ANeRFTrainer, TrainSettings  # noqa: E402

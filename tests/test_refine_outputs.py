@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("torch")
+pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
 
 sys.path.insert(0, str(Path(__file__).parent))
 from refine_helpers import refine_cfg, toy_scene_file  # noqa: E402

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("torch")
+pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
 
 from mocapd.daemon.errors import RecordingError  # noqa: E402
 
