@@ -20,6 +20,7 @@ POSE2SIM = ("pose2sim", "0.10.49")
 MEDIAPIPE = ("mediapipe", "0.10.14")
 ANNY = ("anny", "0.6.2")
 POSE2SIM_DEMO_PREFIX = "Pose2Sim/Demo_SinglePerson/"
+POSE2SIM_MULTI_PREFIX = "Pose2Sim/Demo_MultiPerson/"
 
 
 def cache_dir() -> Path:
@@ -75,6 +76,13 @@ def pose2sim_demo() -> Path:
     """The Pose2Sim ``Demo_SinglePerson`` folder: ``videos/cam0{1..4}.mp4``,
     ``calibration/Calib.qca.txt``, ``calibration/intrinsics/int_cam0N_img/*.jpg``."""
     return extract_from_wheel(*POSE2SIM, POSE2SIM_DEMO_PREFIX)
+
+
+def pose2sim_multiperson_demo() -> Path:
+    """The Pose2Sim ``Demo_MultiPerson`` folder: ``videos/cam0{1..4}.mp4`` (100 frames each,
+    1088x1920, 60 fps: a man walking on the platform, a woman beside him, a bystander at the
+    back of views 1 and 2) and ``calibration/Calib.qca.txt`` (the rig of the single-person demo)."""
+    return extract_from_wheel(*POSE2SIM, POSE2SIM_MULTI_PREFIX)
 
 
 def pose2sim_videos() -> list[Path]:

@@ -97,6 +97,8 @@ class Components:
     make_recorder: Callable[..., Any] | None = None  # (path, RecordingConfig) -> McapRecorder
     load_calibration: Callable[..., dict] | None = None  # (path) -> {name: CameraModel}
     correct_swaps: Callable[..., tuple] | None = None  # (cams, uv, conf, groups, prior=) -> (uv, conf, swapped (C, G))
+    # (cams, uv (C,26,2), conf (C,26), prefer=, prefer_radius_m=, aim=, switch=) -> Choice | None
+    choose_views: Callable[..., Any] | None = None
 
 
 def _missing(what: str, module: str, e: Exception):
@@ -133,6 +135,7 @@ def default_components() -> Components:
     anatomy = imp("mocapd.calibration.triangulate", "Anatomy", "left/right swap correction")
     if isinstance(anatomy, type):  # (not the stand-in of a missing module)
         swaps = functools.partial(swaps, anatomy=anatomy(**SWAP_ANATOMY))
+    choose = imp("mocapd.calibration.association", "choose_views", "multi-person view association")
 
     def make_fitter(fcfg):
         return fitter_cls(load_body(fcfg.body), fcfg, compile=getattr(fcfg, "compile", "wait"))
@@ -154,6 +157,7 @@ def default_components() -> Components:
         make_recorder=recorder,
         load_calibration=load_calib,
         correct_swaps=swaps,
+        choose_views=choose,
     )
 
 
@@ -824,6 +828,11 @@ class Pipeline:
         self._jump_frame: str | None = None
         self._jumps = 0  # keypoints held out by the jump gate
         self._swap_prior: tuple[int, np.ndarray] | None = None  # (t_ns, (26, 3) world, NaN unseen)
+        # several people in view (_check_person): the person the rig follows, (t_ns, centre (3,),
+        # (26, 3) body for the views' regions), and per camera the sets it followed someone else
+        self._rig_person: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._rig_aim: np.ndarray | None = None
+        self._other_person: dict[str, int] = {}
         # the rig as calibrated, never changed by the frames: a frame of another size gets a
         # model adapted from it (_calibration_at), so one odd frame costs no camera its calibration
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
@@ -1225,13 +1234,109 @@ class Pipeline:
                     views[cam] = v
                 if views and not self._abort.is_set():
                     # configured camera order, whatever order the answers came in
-                    self._fusion_box.put((seq, {n: views[n] for n in self.workers if n in views}))
+                    views = {n: views[n] for n in self.workers if n in views}
+                    try:  # before the next set's frames go to the cameras: they follow its decision
+                        views = self._check_person(views)
+                    except Exception as e:  # a stage fault never ends the daemon: the set goes on as it is
+                        _stage_error("person check", e)
+                    self._fusion_box.put((seq, views))
         except Closed:
             pass
         finally:
             for w in self.workers.values():
                 w.job.close()
             self._fusion_box.close()
+
+    # -- several people: the views follow one ------------------------------
+    def _check_person(self, views: dict[str, _View]) -> dict[str, _View]:
+        """With a calibrated rig, the views of a set that see the person the rig follows, the
+        others left out of the fusion and pointed at that person for the next frame.
+
+        Each camera follows a person on its own; with several people in view they can follow
+        different ones, and a triangulation of them mixes the bodies. The views that are one
+        person through the calibration (``calibration.association.choose_views``) are kept:
+        the person the rig already follows while two views agree on it (within
+        ``max(0.3 m, filter.max_speed_mps x the time since)``), else (start, or it was not seen
+        for ``filter.lost_after_s``) the one most views agree on, ties to the one nearest the
+        middle of the capture volume. While only one view sees the followed person, that view is
+        kept. A view on another person (or on nobody) gets the region of the followed person's
+        projection (``redirect``) and is left out of this set (``other_person`` in the stats).
+        Decided in the perception coordinator, before the next set's frames go out, so a
+        lossless replay decides alike every run."""
+        choose = self.comp.choose_views
+        if choose is None or not self.multiview:
+            return views
+        cams: dict[str, Any] = {}
+        for n, v in views.items():
+            cm = self._calibration_at(n, v.frame.size_wh)
+            if cm is not None:
+                cams[n] = cm
+        if len(cams) < 2:
+            return views
+        names = list(cams)
+        ts = min(views[n].frame.timestamp_ns for n in names)
+        uv = np.full((len(names), N_KP, 2), np.nan)
+        conf = np.zeros((len(names), N_KP))
+        for i, n in enumerate(names):
+            kp = views[n].kp
+            if kp is not None:
+                uv[i], conf[i] = kp.uv_px, np.where(kp.conf >= self.cfg.fitting.min_conf, kp.conf, 0.0)
+        fc = self.cfg.filter
+        target = self._rig_person
+        if target is not None and not 0 <= ts - target[0] <= fc.lost_after_s * 1e9:
+            target = None  # not seen for lost_after_s (or another clock): choose afresh
+        if self._rig_aim is None:
+            from mocapd.calibration.association import aim_point
+
+            self._rig_aim = aim_point(list(self.calibration.values()))
+        radius = 0.3 if target is None else max(0.3, fc.max_speed_mps * (ts - target[0]) * 1e-9)
+        choice = choose([cams[n] for n in names], uv, conf, prefer=None if target is None else target[1],
+                        prefer_radius_m=radius, aim=self._rig_aim, switch=target is None)
+        from mocapd.calibration.association import body_from_points, body_points, person_size_px
+
+        if choice is not None:
+            keep = {names[i] for i in choice.views}
+            body = body_from_points(choice.points)
+            self._rig_person = (ts, np.asarray(choice.centre, np.float64), body)
+        elif target is not None:
+            # the followed person in fewer than two agreeing views: keep a view where it is
+            body = target[2]
+            pts, w = body_points(uv, conf)
+            size = person_size_px(uv, conf)
+            hips = [i for i, n in enumerate(names) if w[i, 2] > 0]  # BODY_POINTS[2]: mid-hips
+            keep = set()
+            for i in hips:
+                p = cams[names[i]].project(target[1][None])[0]
+                if np.hypot(*(pts[i, 2] - p)) <= max(15.0, 0.2 * size[i]):
+                    keep.add(names[i])
+            if keep:
+                self._rig_person = (ts, target[1], body)
+        else:
+            return views  # nobody seen by two agreeing views, nobody followed: each view its own
+        from mocapd.fitting.roi import roi_from_body
+
+        out = dict(views)
+        for n in names:
+            if n in keep:
+                continue
+            v = views[n]
+            if v.kp is not None:
+                self._other_person[n] = self._other_person.get(n, 0) + 1
+                out[n] = _View(v.frame, None, v.trace)
+            redirect = getattr(self.workers[n].detector, "redirect", None) if n in self.workers else None
+            if redirect is None:
+                continue
+            cam = cams[n]
+            ok = np.isfinite(body).all(-1)
+            if ok.sum() < 4 or (cam.world_to_cam(body[ok])[:, 2] <= 0.05).any():
+                continue
+            b2 = np.full((N_KP, 2), np.nan)
+            b2[ok] = cam.project(body[ok])
+            roi = roi_from_body(np.nan_to_num(b2), ok.astype(np.float64), min_conf=0.5)
+            w, h = v.frame.size_wh
+            if roi is not None and -0.25 * w <= roi.cx <= 1.25 * w and -0.25 * h <= roi.cy <= 1.25 * h:
+                redirect(roi)
+        return out
 
     # -- fusion ---------------------------------------------------------------
     def _fusion(self) -> None:
@@ -1696,6 +1801,8 @@ class Pipeline:
             "fit_path": getattr(self.fitter, "path", None),
             # left/right label swaps undone before triangulation, per "camera:group"
             "swaps": dict(self._swaps),
+            # frame sets each camera followed another person than the rig's, left out of the fusion
+            "other_person": dict(self._other_person),
             # 3D keypoints held out of their frame by the jump gate (filter.max_jump_m)
             "jumps": self._jumps,
             # frame sets fused, by number of views in them (of len(cameras))

@@ -18,7 +18,11 @@ timings) out.
   detector's head/feet confusion on a partial body at the image edge);
 * the model's presence score decides loss (``min_presence``); a region that
   would jump far from the followed person is not taken (the demo has a
-  bystander in two views).
+  bystander in two views);
+* a calibrated rig can hand a view the region of the person the other views
+  follow (:meth:`PersonKeypointDetector.redirect`, from
+  ``mocapd.daemon.pipeline``'s person check): the next frame is inferred there,
+  instead of the view's own region or a detection.
 """
 
 from __future__ import annotations
@@ -104,6 +108,13 @@ class PersonKeypointDetector:
         self.detections = 0
         self.losses = 0
         self.missed = 0  # consecutive frames without the person
+        self.redirects = 0
+        self._redirect: Roi | None = None
+
+    def redirect(self, roi: Roi) -> None:
+        """Follow the person in ``roi`` from the next frame on (the rig's person, seen by the
+        other views: this view followed someone else, or nobody); its own region is dropped."""
+        self._redirect = roi
 
     # ------------------------------------------------------------------ steps
     def _pick(self, dets: list[Detection], img_wh) -> Detection | None:
@@ -173,6 +184,11 @@ class PersonKeypointDetector:
         self.frames += 1
         timings = {"crop": 0.0, "inference": 0.0, "decode": 0.0, "detect": 0.0, "mask": 0.0}
         res = None
+        if self._redirect is not None:
+            self.roi, self._redirect = self._redirect, None
+            self.last_center, self.last_size = self.roi.center, self.roi.size
+            self.missed = 0  # a loss now looks for a person near the region given
+            self.redirects += 1
         roi = self.roi
         for _attempt in range(2):
             from_detection = roi is None

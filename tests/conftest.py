@@ -18,6 +18,17 @@ def pose2sim_demo():
         pytest.skip(f"Pose2Sim demo not available: {e}")
 
 
+@pytest.fixture(scope="session")
+def pose2sim_multiperson():
+    """Path of Pose2Sim's Demo_MultiPerson folder (4 videos of two people, the same rig's calibration)."""
+    from mocapd.daemon.datasets import pose2sim_multiperson_demo as fetch
+
+    try:
+        return fetch()
+    except DatasetUnavailable as e:  # only when the registry cannot be reached
+        pytest.skip(f"Pose2Sim multi-person demo not available: {e}")
+
+
 @pytest.fixture(scope="module")
 def toy():
     """The procedural toy body (numpy only, deterministic), one per test module."""
