@@ -7,15 +7,19 @@ import pytest
 from mocapd.daemon.errors import DatasetUnavailable
 
 
+def _dataset(fetch, what: str):
+    try:
+        return fetch()
+    except DatasetUnavailable as e:  # only when the registry cannot be reached
+        pytest.skip(f"{what} not available: {e}")
+
+
 @pytest.fixture(scope="session")
 def pose2sim_demo():
     """Path of Pose2Sim's Demo_SinglePerson folder (videos, calibration, checkerboards)."""
     from mocapd.daemon.datasets import pose2sim_demo as fetch
 
-    try:
-        return fetch()
-    except DatasetUnavailable as e:  # only when the registry cannot be reached
-        pytest.skip(f"Pose2Sim demo not available: {e}")
+    return _dataset(fetch, "Pose2Sim demo")
 
 
 @pytest.fixture(scope="session")
@@ -23,10 +27,7 @@ def pose2sim_multiperson():
     """Path of Pose2Sim's Demo_MultiPerson folder (4 videos of two people, the same rig's calibration)."""
     from mocapd.daemon.datasets import pose2sim_multiperson_demo as fetch
 
-    try:
-        return fetch()
-    except DatasetUnavailable as e:  # only when the registry cannot be reached
-        pytest.skip(f"Pose2Sim multi-person demo not available: {e}")
+    return _dataset(fetch, "Pose2Sim multi-person demo")
 
 
 @pytest.fixture(scope="module")

@@ -51,6 +51,16 @@ def wait_for(cond, timeout=2.0):
     return cond()
 
 
+def track(s, n: int, dt: float) -> float:
+    """``n`` ticks of a sink tracking BENT from t = 0 (a fresh pose each tick); the time next."""
+    t = 0.0
+    for _ in range(n):
+        s.submit(BENT)
+        s._tick(t)
+        t += dt
+    return t
+
+
 # ----------------------------------------------------------------- Dynamixel
 @pytest.fixture
 def dxl():
@@ -95,11 +105,7 @@ def test_after_an_estop_clear_a_dynamixel_resumes_from_where_it_sagged(dxl):
     a jump back at the Profile Velocity's pace when the torque came on)."""
     s = dxl_sink(dxl)
     try:
-        t = 0.0
-        for _ in range(100):
-            s.submit(BENT)
-            s._tick(t)
-            t += 0.01
+        t = track(s, 100, 0.01)
         s.latch.trip("test")
         s._tick(t)
         assert wait_for(lambda: set(dxl.torque.values()) == {0})
@@ -239,11 +245,7 @@ def test_a_maestro_limp_after_the_estop_is_no_warning_at_the_clear(caplog):
     m = FakeMaestro({1: 1200.0, 2: 1800.0})
     s = maestro_sink(m.port)
     try:
-        t = 0.0
-        for _ in range(5):
-            s.submit(BENT)
-            s._tick(t)
-            t += 0.02
+        t = track(s, 5, 0.02)
         s.latch.trip("test")
         s._tick(t)
         assert wait_for(lambda: m.q == {1: 0, 2: 0})  # the safe-off reached it: no pulses
@@ -343,11 +345,7 @@ def test_an_odrive_that_does_not_answer_resumes_from_the_last_command_after_a_re
     chan = f"resume-{request.node.name}"
     s = can_sink("odrive", chan, heartbeat_timeout_s=0)
     try:
-        t = 0.0
-        for _ in range(100):
-            s.submit(BENT)
-            s._tick(t)
-            t += 0.01
+        t = track(s, 100, 0.01)
         before = s.last_command.copy()
         from mocapd.daemon.errors import DeviceIOError
 
