@@ -28,6 +28,7 @@ timings) out.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from pathlib import Path
 
@@ -65,6 +66,7 @@ class PersonKeypointDetector:
         reacquire_frames: int = 30,
     ):
         self.cfg = cfg
+        self._redirect_lock = threading.Lock()  # redirect (the coordinator) vs process (the camera's worker)
         self.spec = load_spec(cfg.path)
         if self.spec.width != self.spec.height:  # (it failed on every frame instead)
             raise ModelError(f"{self.spec.path}: input {self.spec.width}x{self.spec.height}: the person's "
@@ -113,8 +115,12 @@ class PersonKeypointDetector:
 
     def redirect(self, roi: Roi) -> None:
         """Follow the person in ``roi`` from the next frame on (the rig's person, seen by the
-        other views: this view followed someone else, or nobody); its own region is dropped."""
-        self._redirect = roi
+        other views: this view followed someone else, or nobody); its own region is dropped.
+        Safe from another thread (the perception coordinator) while this one is in
+        :meth:`process`: the region is handed over under a lock, never lost to the frame's
+        take of the one before."""
+        with self._redirect_lock:
+            self._redirect = roi
 
     # ------------------------------------------------------------------ steps
     def _pick(self, dets: list[Detection], img_wh) -> Detection | None:
@@ -184,8 +190,10 @@ class PersonKeypointDetector:
         self.frames += 1
         timings = {"crop": 0.0, "inference": 0.0, "decode": 0.0, "detect": 0.0, "mask": 0.0}
         res = None
-        if self._redirect is not None:
-            self.roi, self._redirect = self._redirect, None
+        with self._redirect_lock:
+            given, self._redirect = self._redirect, None
+        if given is not None:
+            self.roi = given
             self.last_center, self.last_size = self.roi.center, self.roi.size
             self.missed = 0  # a loss now looks for a person near the region given
             self.redirects += 1
