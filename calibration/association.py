@@ -21,7 +21,8 @@ import numpy as np
 
 from mocapd.calibration.camera import CameraModel
 from mocapd.calibration.triangulate import reprojection_error, triangulate
-from mocapd.fitting.types import HALPE_INDEX
+from mocapd.fitting.roi import Roi, roi_from_body
+from mocapd.fitting.types import HALPE_INDEX, N_KP
 
 _PAIRS = ("eye", "ear", "shoulder", "elbow", "wrist", "hip", "knee", "ankle", "big_toe", "small_toe", "heel")
 _CENTRE = ("nose", "neck", "hip")
@@ -173,3 +174,19 @@ def body_from_points(points: np.ndarray) -> np.ndarray:
         out[a] = p
         out[b] = p
     return out
+
+
+def region_in_view(cam: CameraModel, body: np.ndarray, size_wh) -> Roi | None:
+    """The region of ``body`` ((26, 3) world, NaN unknown: :func:`body_from_points`) in the view
+    of ``cam`` with frames of ``size_wh``: None when fewer than 4 of its points are known, one is
+    behind or at the camera, or the region's centre is more than a quarter frame outside it."""
+    ok = np.isfinite(body).all(-1)
+    if ok.sum() < 4 or (cam.world_to_cam(body[ok])[:, 2] <= 0.05).any():
+        return None
+    b2 = np.full((N_KP, 2), np.nan)
+    b2[ok] = cam.project(body[ok])
+    roi = roi_from_body(np.nan_to_num(b2), ok.astype(np.float64), min_conf=0.5)
+    w, h = size_wh
+    if roi is None or not (-0.25 * w <= roi.cx <= 1.25 * w and -0.25 * h <= roi.cy <= 1.25 * h):
+        return None
+    return roi

@@ -97,8 +97,9 @@ class Components:
     make_recorder: Callable[..., Any] | None = None  # (path, RecordingConfig) -> McapRecorder
     load_calibration: Callable[..., dict] | None = None  # (path) -> {name: CameraModel}
     correct_swaps: Callable[..., tuple] | None = None  # (cams, uv, conf, groups, prior=) -> (uv, conf, swapped (C, G))
-    # (cams, uv (C,26,2), conf (C,26), prefer=, prefer_radius_m=, aim=, switch=) -> Choice | None
-    choose_views: Callable[..., Any] | None = None
+    # several people in view: mocapd.calibration.association (choose_views, aim_point,
+    # body_from_points, body_points, person_size_px, region_in_view) or a stand-in; None: no check
+    association: Any = None
 
 
 def _missing(what: str, module: str, e: Exception):
@@ -135,7 +136,10 @@ def default_components() -> Components:
     anatomy = imp("mocapd.calibration.triangulate", "Anatomy", "left/right swap correction")
     if isinstance(anatomy, type):  # (not the stand-in of a missing module)
         swaps = functools.partial(swaps, anatomy=anatomy(**SWAP_ANATOMY))
-    choose = imp("mocapd.calibration.association", "choose_views", "multi-person view association")
+    try:
+        import mocapd.calibration.association as association
+    except ImportError:  # (without it each view follows its own person)
+        association = None
 
     def make_fitter(fcfg):
         return fitter_cls(load_body(fcfg.body), fcfg, compile=getattr(fcfg, "compile", "wait"))
@@ -157,7 +161,7 @@ def default_components() -> Components:
         make_recorder=recorder,
         load_calibration=load_calib,
         correct_swaps=swaps,
-        choose_views=choose,
+        association=association,
     )
 
 
@@ -1263,8 +1267,8 @@ class Pipeline:
         projection (``redirect``) and is left out of this set (``other_person`` in the stats).
         Decided in the perception coordinator, before the next set's frames go out, so a
         lossless replay decides alike every run."""
-        choose = self.comp.choose_views
-        if choose is None or not self.multiview:
+        assoc = self.comp.association
+        if assoc is None or not self.multiview:
             return views
         cams: dict[str, Any] = {}
         for n, v in views.items():
@@ -1286,23 +1290,19 @@ class Pipeline:
         if target is not None and not 0 <= ts - target[0] <= fc.lost_after_s * 1e9:
             target = None  # not seen for lost_after_s (or another clock): choose afresh
         if self._rig_aim is None:
-            from mocapd.calibration.association import aim_point
-
-            self._rig_aim = aim_point(list(self.calibration.values()))
+            self._rig_aim = assoc.aim_point(list(self.calibration.values()))
         radius = 0.3 if target is None else max(0.3, fc.max_speed_mps * (ts - target[0]) * 1e-9)
-        choice = choose([cams[n] for n in names], uv, conf, prefer=None if target is None else target[1],
-                        prefer_radius_m=radius, aim=self._rig_aim, switch=target is None)
-        from mocapd.calibration.association import body_from_points, body_points, person_size_px
-
+        choice = assoc.choose_views([cams[n] for n in names], uv, conf, prefer=None if target is None else target[1],
+                                    prefer_radius_m=radius, aim=self._rig_aim, switch=target is None)
         if choice is not None:
             keep = {names[i] for i in choice.views}
-            body = body_from_points(choice.points)
+            body = assoc.body_from_points(choice.points)
             self._rig_person = (ts, np.asarray(choice.centre, np.float64), body)
         elif target is not None:
             # the followed person in fewer than two agreeing views: keep a view where it is
             body = target[2]
-            pts, w = body_points(uv, conf)
-            size = person_size_px(uv, conf)
+            pts, w = assoc.body_points(uv, conf)
+            size = assoc.person_size_px(uv, conf)
             hips = [i for i, n in enumerate(names) if w[i, 2] > 0]  # BODY_POINTS[2]: mid-hips
             keep = set()
             for i in hips:
@@ -1313,8 +1313,6 @@ class Pipeline:
                 self._rig_person = (ts, target[1], body)
         else:
             return views  # nobody seen by two agreeing views, nobody followed: each view its own
-        from mocapd.fitting.roi import roi_from_body
-
         out = dict(views)
         for n in names:
             if n in keep:
@@ -1326,15 +1324,8 @@ class Pipeline:
             redirect = getattr(self.workers[n].detector, "redirect", None) if n in self.workers else None
             if redirect is None:
                 continue
-            cam = cams[n]
-            ok = np.isfinite(body).all(-1)
-            if ok.sum() < 4 or (cam.world_to_cam(body[ok])[:, 2] <= 0.05).any():
-                continue
-            b2 = np.full((N_KP, 2), np.nan)
-            b2[ok] = cam.project(body[ok])
-            roi = roi_from_body(np.nan_to_num(b2), ok.astype(np.float64), min_conf=0.5)
-            w, h = v.frame.size_wh
-            if roi is not None and -0.25 * w <= roi.cx <= 1.25 * w and -0.25 * h <= roi.cy <= 1.25 * h:
+            roi = assoc.region_in_view(cams[n], body, v.frame.size_wh)
+            if roi is not None:
                 redirect(roi)
         return out
 

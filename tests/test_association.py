@@ -5,9 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mocapd.calibration.association import aim_point, body_from_points, choose_views
+from mocapd.calibration.association import aim_point, body_from_points, choose_views, region_in_view
 from mocapd.calibration.camera import CameraModel
-from mocapd.fitting.roi import roi_from_body
 from mocapd.fitting.types import HALPE_INDEX
 
 SWAPS = [(HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for n in ("shoulder", "elbow", "wrist", "hip", "knee", "ankle")]
@@ -100,7 +99,6 @@ def test_the_chosen_person_gives_each_view_its_region():
     cams = rig(4)
     uv, conf = views_of(cams, [A, A, A, B])
     ch = choose_views(cams, uv, conf, aim=aim_point(cams))
-    b2 = cams[3].project(body_from_points(ch.points))
-    roi = roi_from_body(b2, np.isfinite(b2).all(-1).astype(float), min_conf=0.5)
+    roi = region_in_view(cams[3], body_from_points(ch.points), cams[3].size_wh)  # as the pipeline asks
     hip = cams[3].project(A[HALPE_INDEX["hip"]][None])[0]
     assert np.hypot(*(roi.center - hip)) < 0.2 * roi.size  # on A, where view 4 followed B
