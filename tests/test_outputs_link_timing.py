@@ -36,19 +36,27 @@ class LateClock:
         return self.t
 
 
+def _descheduled_writes(monkeypatch):
+    """Every clock a serial write may read is a LateClock: pyserial's (its write timeout) and
+    the one SerialLink's own write waits by."""
+    from serial.serialutil import Timeout
+
+    monkeypatch.setattr(Timeout, "TIME", LateClock())
+    _late_clock_in_hardware(monkeypatch, LateClock())
+
+
 @needs_pty
 def test_a_serial_write_that_went_out_is_no_fault_however_late_the_process_ran(monkeypatch):
     """pyserial raises its write timeout when the timeout has run out at its check after the
     bytes went into the kernel's buffer: every tick here (its clock 0.1 s later at each
     reading, the write timeout 50 ms) was a device fault and a reconnect, though every
     byte reached the Maestro."""
-    from serial.serialutil import Timeout
     from test_outputs_resume import FakeMaestro, maestro_sink
 
     m = FakeMaestro({1: 1200.0, 2: 1800.0})
     s = maestro_sink(m.port)
     try:
-        monkeypatch.setattr(Timeout, "TIME", LateClock())
+        _descheduled_writes(monkeypatch)
         for k in range(10):
             s.submit(BENT)
             s._tick(0.02 * k)
@@ -69,14 +77,12 @@ def test_a_port_that_stops_draining_is_a_fault_within_the_write_timeout(monkeypa
     """Nobody reads the pseudo-terminal (a USB adapter that stopped draining): once its buffer
     is full a write waits at most the write timeout for room, then is a device fault naming
     the port as stuck; never a write that blocks the sink (or, descheduled, spins) for ever."""
-    from serial.serialutil import Timeout
-
     master, slave = os.openpty()
     link = SerialLink(os.ttyname(slave), 115200)
     try:
         link.open()
         if late:
-            monkeypatch.setattr(Timeout, "TIME", LateClock())
+            _descheduled_writes(monkeypatch)
         with pytest.raises(DeviceIOError, match="stuck: .* bytes written in 50 ms"):
             for _ in range(10_000):  # far more than the pty's buffer holds
                 link.write(bytes(1000))

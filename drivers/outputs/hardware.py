@@ -104,9 +104,7 @@ class SerialLink:
         draining: out_waiting stays full) is a device fault. The timeout is only ever checked
         after a write attempt that left bytes over, so a write that completed never counts as
         one, however late the process ran."""
-        from serial.serialutil import Timeout
-
-        view, timeout = memoryview(data), None
+        view, deadline = memoryview(data), None
         while True:
             try:
                 view = view[os.write(self._fd, view):]
@@ -114,9 +112,10 @@ class SerialLink:
                 pass
             if not view:
                 return len(data)
-            if timeout is None:
-                timeout = Timeout(self.write_timeout)
-            elif timeout.expired():
+            now = time.monotonic()
+            if deadline is None:
+                deadline = now + self.write_timeout
+            elif now >= deadline:
                 try:
                     queued = f"{self.serial.out_waiting} bytes"
                 except Exception:  # noqa: BLE001 - only for the message
@@ -124,7 +123,7 @@ class SerialLink:
                 raise DeviceIOError(f"serial port {self.url}: stuck: {len(data) - len(view)} of {len(data)} bytes "
                                     f"written in {self.write_timeout * 1000:.0f} ms (out_waiting {queued}; "
                                     "the adapter does not drain)")
-            select.select([], [self._fd], [], timeout.time_left())
+            select.select([], [self._fd], [], max(0.0, deadline - now))
 
     def read_available(self) -> bytes:
         """What the port received so far (never blocks)."""
