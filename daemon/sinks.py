@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.daemon.config import FILE_OUTPUT_KINDS, numbered_name, output_file
+from mocapd.daemon.config import FILE_OUTPUT_KINDS, command_range, numbered_name, output_file
 from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, SafetyError
 from mocapd.drivers.outputs.safety import EstopLatch, SafetyLayer, check_wire
 from mocapd.fitting.types import BodyPose
@@ -362,8 +362,6 @@ class HardwareSink(Sink):
         pos = self.driver.read_positions()
         if pos is None:
             return fallback
-        from mocapd.daemon.config import command_range
-
         pos = np.asarray(pos, dtype=np.float64).reshape(-1)
         base = self.retarget.neutral if fallback is None else np.asarray(fallback, dtype=np.float64)
         if pos.shape != base.shape:
@@ -372,9 +370,10 @@ class HardwareSink(Sink):
         ok = np.isfinite(pos)
         names = self.retarget.names
         for k, c in enumerate(self.cfg.channels):
-            r = command_range(self.kind, c.unit, getattr(self.cfg, "counts_per_turn", 0))
-            if self.kind == "cubemars":
+            if self.kind == "cubemars":  # (a CAN kind: no range of command_range's)
                 r = (-self.cfg.mit_ranges[0], self.cfg.mit_ranges[0], "")
+            else:
+                r = command_range(self.kind, c.unit, getattr(self.cfg, "counts_per_turn", 0))
             if ok[k] and r is not None and not r[0] <= pos[k] <= r[1]:
                 ok[k] = False
         self.positions_read = int(ok.sum())
