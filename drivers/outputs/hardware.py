@@ -656,18 +656,19 @@ class OdriveDriver(_CanDriver):
         for n in self.nodes:
             self.link.write(odrive.arbitration_id(n, odrive.GET_ENCODER_ESTIMATES), b"", remote_dlc=8)
         pos: dict[int, float] = {}
+        seen = 0  # frames parsed so far
 
         def done(frames):
-            for m in frames[len(self._held):]:
-                self._held.append(m)
+            nonlocal seen
+            for m in frames[seen:]:
                 e = None if m.is_extended_id or m.is_remote_frame else odrive.parse_encoder_estimates(
                     m.arbitration_id, bytes(m.data))
                 if e is not None and e[0] in self.nodes:
                     pos[e[0]] = e[1]
+            seen = len(frames)
             return len(pos) >= len(self.nodes)
 
-        self._held = []
-        self.link.receive_until(CAN_REPLY_WAIT_S, done)
+        self._held = self.link.receive_until(CAN_REPLY_WAIT_S, done)
         return np.array([pos.get(int(i), np.nan) for i in self.index], dtype=np.float64)
 
     def poll_status(self, now):
