@@ -150,8 +150,9 @@ class SerialLink:
             # (a loaded host) still takes the reply that came meanwhile (it read nothing, and a
             # device that had answered counted as silent: a Dynamixel's missed status read)
             late = time.monotonic() >= deadline
-            buf += self.read_available()
-            if done(buf) or late:
+            got = self.read_available()
+            buf += got
+            if (got and done(buf)) or late:  # (done parses the reply: only when more of it came)
                 return buf
             time.sleep(0.0002)
 
