@@ -476,6 +476,10 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         rows.append(("swaps undone", ", ".join(f"{cam} {group} {v}" for cam, group, v in swaps)))
     if run.stats.get("jumps"):
         rows.append(("jumps held out", f"{run.stats['jumps']} keypoint(s)"))
+    other = {cam: n for cam, n in sorted(run.stats.get("other_person", {}).items()) if n}
+    if other:  # views on someone else than the rig's person, left out of those sets
+        rows.append(("other person", ", ".join(f"{cam} {n} set(s)" for cam, n in other.items())
+                     + " left out (following someone else)"))
     for name, st in run.stats.get("sinks", {}).items():
         keys = [k for k in ("sent", "submitted", "drops", "errors", "clients") if k in st]
         rows.append((f"sink {name}", ", ".join(f"{k} {st[k]}" for k in keys) or "-"))

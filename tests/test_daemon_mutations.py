@@ -735,10 +735,12 @@ def test_the_replay_summary_names_the_swaps_undone_and_the_jumps_held_out():
     def rows(stats):
         return dict(summary_rows(ReplayRun([_row(i + 1, 0) for i in range(3)], ["cam0", "cam1"], 3.0, stats, {})))
 
-    got = rows({"swaps": {"cam1:legs": 21, "cam1:arms": 4, "cam0:face": 0}, "jumps": 7})
+    got = rows({"swaps": {"cam1:legs": 21, "cam1:arms": 4, "cam0:face": 0}, "jumps": 7,
+                "other_person": {"cam1": 21, "cam0": 0}})
     assert got["swaps undone"] == "cam1 arms 4, cam1 legs 21" and got["jumps held out"] == "7 keypoint(s)"
-    quiet = rows({"swaps": {"cam0:face": 0}, "jumps": 0})
-    assert "swaps undone" not in quiet and "jumps held out" not in quiet
+    assert got["other person"] == "cam1 21 set(s) left out (following someone else)"
+    quiet = rows({"swaps": {"cam0:face": 0}, "jumps": 0, "other_person": {"cam0": 0}})
+    assert "swaps undone" not in quiet and "jumps held out" not in quiet and "other person" not in quiet
 
 
 def test_a_realtime_replay_below_0_9_of_the_recorded_speed_says_it_fell_behind():
