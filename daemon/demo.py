@@ -7,7 +7,8 @@ through perception → lifting/triangulation → fitting → filter → sinks wi
 the shipped model, publishing to VMC (127.0.0.1) and WebSocket outputs, and
 writes into ``--out`` (default ``out/demo``): ``demo.mcap`` (recording),
 ``poses.npz``, ``overlay.mp4`` (keypoints, skeleton and projected body mesh
-over the frames), ``contact_sheet.png``, then prints a summary table.
+over the frames), ``contact_sheet.png``, ``calibration.toml`` (replacing only an earlier
+demo's files of those names: :func:`output_problem`), then prints a summary table.
 
 When a stage it needs has not been built, it says which and stops: it never
 fakes a part of the path.
@@ -98,6 +99,43 @@ def demo_config(videos: list[Path], out: Path, config: str | None = None):
     d["recording"] = {**d["recording"], "masks": True}
     base = validate_dict(d, str(out / "demo.toml"), check_files=False)
     return replay_config(videos, base)
+
+
+#: what the demo's calibration.toml says it is ([metadata] source): an earlier demo's is replaced
+DEMO_CALIBRATION_SOURCE = "mocapd demo: Pose2Sim Demo_SinglePerson, Qualisys calibration, y up"
+#: the files the demo writes into --out, by the kind an earlier one of them is
+OUTPUTS = {"poses.npz": "npz", "demo.mcap": "mcap", "overlay.mp4": "video", "contact_sheet.png": "image",
+           "calibration.toml": "calibration"}
+
+
+def output_problem(out: Path) -> str | None:
+    """Why the demo must not write into ``out``: one of its file names there holds something
+    that is no earlier demo's output (a user's poses, recording, video, image or calibration:
+    ``--out .`` in a project folder replaced them without a word); None when it may."""
+    import tomllib
+
+    from mocapd.daemon.replay import POSES_MEMBERS
+    from mocapd.daemon.writable import foreign_file
+
+    for name, kind in OUTPUTS.items():
+        p = out / name
+        if kind != "calibration":
+            what = foreign_file(p, kind, npz_members=POSES_MEMBERS)
+        elif (what := foreign_file(p, "text")) == "a text file":
+            try:
+                meta = tomllib.loads(p.read_text(encoding="utf-8")).get("metadata", {})
+            except (OSError, UnicodeError, tomllib.TOMLDecodeError):
+                meta = {}
+            poses = out / "poses.npz"
+            # the demo's own says so in its metadata; one from before it did (the writer's
+            # defaults only: no source, not adjusted, error 0) is known by the demo's poses beside it
+            own = isinstance(meta, dict) and (meta.get("source") == DEMO_CALIBRATION_SOURCE or (
+                meta == {"adjusted": False, "error": 0.0} and poses.is_file()
+                and foreign_file(poses, "npz", npz_members=POSES_MEMBERS) is None))
+            what = None if own else "a calibration or other text file, not the demo's"
+        if what is not None:
+            return f"{p} exists and is {what}"
+    return None
 
 
 def _fetch():
@@ -266,6 +304,8 @@ def main(args) -> int:
     # (a file there, a path under a file, /proc: an OSError traceback before the footage)
     if (why := write_problem(out)) is not None:
         raise ConfigError(f"--out {args.out}: cannot make or write folder {out}: {why}")
+    if (why := output_problem(out)) is not None:
+        raise ConfigError(f"--out {args.out}: {why}; refusing to overwrite it (choose another --out)")
     print("fetching the Pose2Sim demo footage (cached after the first run) ...", flush=True)
     root, videos = _fetch()
     qca = root / "calibration" / "Calib.qca.txt"
@@ -286,7 +326,7 @@ def main(args) -> int:
     ordered = list(cams_all.values())  # the calibration's cameras in the videos' order
     calib = {n: ordered[i].__class__(n, ordered[i].K, ordered[i].dist, ordered[i].size_wh, ordered[i].R, ordered[i].t)
              for i, n in zip(index, names, strict=True)}
-    save_calibration(calib, out / "calibration.toml")
+    save_calibration(calib, out / "calibration.toml", {"source": DEMO_CALIBRATION_SOURCE})
     if not args.realtime:
         cfg = cfg.model_copy(update={"cameras": [c.model_copy(update={"realtime": False}) for c in cfg.cameras]})
     from mocapd.daemon.preview import serve_for_cli

@@ -56,11 +56,13 @@ _MCAP_MAGIC = b"\x89MCAP0\r\n"  # (drivers.recording.MAGIC; not imported: that p
 
 def foreign_file(path: str | Path, writes: str, *, npz_members: tuple[str, ...] = (),
                  replace_own: bool = True) -> str | None:
-    """What the file at ``path`` is when an output of kind ``writes`` ("mcap", "npz" or "video")
+    """What the file at ``path`` is when an output of kind ``writes`` ("mcap", "npz", "video" or
+    "image")
     would destroy something of the user's there (a device node included: the writers' atomic
     rename would replace it); None when writing may go ahead: no file, an
     empty one, or (with ``replace_own``) one of the same kind (an MCAP recording; an npz holding
-    every one of ``npz_members``; an MP4, AVI or MKV video). Callers name the option and refuse."""
+    every one of ``npz_members``; an MP4, AVI or MKV video; a PNG or JPEG image). Callers name
+    the option and refuse."""
     p = Path(path).expanduser()
     try:
         if p.exists() and not p.is_file() and not p.is_dir():  # (the atomic rename replaced /dev/full)
@@ -83,7 +85,7 @@ def foreign_file(path: str | Path, writes: str, *, npz_members: tuple[str, ...] 
             return None
         return f"an npz with {', '.join(names[:6]) or 'no arrays'}" + (", ..." if len(names) > 6 else "")
     if head.startswith(b"\x89PNG") or head.startswith(b"\xff\xd8\xff"):
-        return "an image"
+        return None if writes == "image" and replace_own else "an image"
     if head[4:8] == b"ftyp" or head.startswith(b"RIFF") or head.startswith(b"\x1a\x45\xdf\xa3"):
         return None if writes == "video" and replace_own else "a video"
     if b"\0" not in head and head.decode("utf-8", errors="replace").count("\ufffd") <= 1:

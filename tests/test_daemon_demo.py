@@ -48,6 +48,58 @@ def test_an_out_folder_that_cannot_be_made_is_named_before_any_work(tmp_path, ca
     assert (tmp_path / "file").read_text() == "mine"
 
 
+@pytest.mark.parametrize("name", ["poses.npz", "demo.mcap", "overlay.mp4", "contact_sheet.png", "calibration.toml"])
+def test_an_out_folder_holding_the_users_files_is_refused_before_any_work(tmp_path, capsys, monkeypatch, name):
+    """The demo writes fixed names into --out: ``mocapd demo --out .`` in a project folder
+    replaced the user's poses.npz, calibration.toml (a rig's own), recording, video or image
+    of those names without a word."""
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.cli import main
+
+    monkeypatch.setattr(demo, "_fetch", lambda: pytest.fail("the demo started"))
+    p = tmp_path / name
+    mine = {"poses.npz": None, "demo.mcap": b"my notes", "overlay.mp4": b"\x89PNG\r\n\x1a\n",
+            "contact_sheet.png": b"\x00\x00\x00\x18ftypmp42", "calibration.toml": None}[name]
+    if name == "poses.npz":
+        np.savez(p, kp3d=np.zeros((2, 26, 3)))  # someone's keypoints, not a replay's poses
+    elif name == "calibration.toml":
+        save_calibration({"rig": CameraModel("rig", np.diag([900.0, 900, 1]), np.zeros(5), (640, 480))}, p)
+    else:
+        p.write_bytes(mine)
+    before = p.read_bytes()
+    assert main(["demo", "--out", str(tmp_path), "--no-preview", "--no-video"]) == 2
+    err = capsys.readouterr().err
+    assert f"--out {tmp_path}: {p} exists and is " in err and "refusing to overwrite it" in err, err
+    assert p.read_bytes() == before
+
+
+def test_an_earlier_demos_outputs_are_replaced(tmp_path):
+    """A rerun into the same --out replaces what the demo wrote there before (each file known
+    as its kind, the calibration by its metadata)."""
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.replay import POSES_MEMBERS
+
+    np.savez(tmp_path / "poses.npz", **{m: np.zeros(2) for m in POSES_MEMBERS})
+    (tmp_path / "demo.mcap").write_bytes(b"\x89MCAP0\r\n" + b"\0" * 8)
+    (tmp_path / "overlay.mp4").write_bytes(b"\x00\x00\x00\x18ftypmp42" + b"\0" * 8)
+    cv2.imwrite(str(tmp_path / "contact_sheet.png"), np.zeros((4, 4, 3), np.uint8))
+    cam = CameraModel("cam01", np.diag([900.0, 900, 1]), np.zeros(5), (640, 480))
+    save_calibration({"cam01": cam}, tmp_path / "calibration.toml", {"source": demo.DEMO_CALIBRATION_SOURCE})
+    assert demo.output_problem(tmp_path) is None
+    assert demo.output_problem(tmp_path / "nothing-there") is None
+    save_calibration({"cam01": cam}, tmp_path / "calibration.toml")  # an earlier version's: no source,
+    assert demo.output_problem(tmp_path) is None  # known by the demo's poses beside it
+    save_calibration({"cam01": cam}, tmp_path / "calibration.toml", {"adjusted": True, "error": 0.4})
+    assert "calibration.toml exists and is a calibration" in demo.output_problem(tmp_path)  # a rig's own
+    save_calibration({"cam01": cam}, tmp_path / "calibration.toml", {"source": "qualisys Calib.qca.txt"})
+    assert "calibration.toml exists and is a calibration or other text file" in demo.output_problem(tmp_path)
+    (tmp_path / "poses.npz").unlink()
+    save_calibration({"cam01": cam}, tmp_path / "calibration.toml")  # no demo's poses beside it: the user's
+    assert "calibration.toml exists and is a calibration or other text file" in demo.output_problem(tmp_path)
+
+
 def test_overlay_draws_keypoints_and_mesh(tmp_path):
     from mocapd.calibration.camera import CameraModel
     from mocapd.daemon.pipeline import FrameResult
