@@ -737,7 +737,10 @@ def test_a_realtime_replay_of_two_views_keeps_its_sets_whole_while_one_drops_fra
     assert err is None
     sv, drops = run.stats["set_views"], run.stats["drops"]
     assert drops["late:a"] >= 10 and drops["late:b"] >= 10      # neither kept every frame
-    assert sv.get(2, 0) >= 15 and sv.get(1, 0) <= 0.2 * sv.get(2, 0), sv
+    # whole sets: few of one view. How many sets there are depends on how far behind the
+    # sources fall (40 here alone or beside two busy loops, 21 now and then, 10 once in a full
+    # CI run, where the grid's stride grows): at least 8, so the ratio is not one of a handful
+    assert sv.get(2, 0) >= 8 and sv.get(1, 0) <= 0.2 * sv.get(2, 0), sv
 
 
 def test_the_keypoint_filter_restarts_when_the_person_is_reacquired(tmp_path):
