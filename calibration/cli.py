@@ -151,7 +151,7 @@ def _out_toml(text: str) -> Path:
     that cannot take a new file.
     """
     from mocapd.daemon.errors import ConfigError
-    from mocapd.daemon.writable import write_problem
+    from mocapd.daemon.writable import overwrite_refusal, write_problem
 
     p = Path(text)
     if p.suffix.lower() != ".toml":
@@ -164,8 +164,7 @@ def _out_toml(text: str) -> Path:
     if p.is_file() and p.stat().st_size > 0:
         what = _not_calibration(p)
         if what:
-            raise ConfigError(f"--out {p}: exists and is {what}, not a mocapd calibration TOML; "
-                              "refusing to overwrite it (choose another --out)")
+            raise ConfigError(overwrite_refusal("--out", p, what, "a mocapd calibration TOML"))
     return p
 
 

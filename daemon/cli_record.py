@@ -20,7 +20,7 @@ from datetime import datetime
 from pathlib import Path
 
 from mocapd.daemon.errors import ConfigError
-from mocapd.daemon.writable import foreign_file, same_file, write_problem
+from mocapd.daemon.writable import foreign_file, overwrite_refusal, same_file, write_problem
 
 log = logging.getLogger("mocapd.record")
 
@@ -173,7 +173,7 @@ def main(args) -> int:
                 raise ConfigError(f"--out {out}: is {what} (it would be overwritten by the recording)")
         # an earlier take (or anything else there) is never replaced: a take cannot be made again
         if (what := foreign_file(out, "mcap", replace_own=False)) is not None:
-            raise ConfigError(f"--out {out}: exists and is {what}; refusing to overwrite it (choose another --out)")
+            raise ConfigError(overwrite_refusal("--out", out, what))
     else:
         folder = cfg.resolve_path(cfg.recording.dir)
         # (load_config checks recording.dir only when the daemon records: recording.enabled)

@@ -37,7 +37,13 @@ import numpy as np
 from mocapd.daemon.config import Config, load_config, validate_dict
 from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.daemon.pipeline import Components, FrameResult, Pipeline, default_components
-from mocapd.daemon.writable import foreign_file, same_file, save_npz_deterministic, write_problem
+from mocapd.daemon.writable import (
+    foreign_file,
+    overwrite_refusal,
+    same_file,
+    save_npz_deterministic,
+    write_problem,
+)
 from mocapd.drivers.outputs.timegrid import snap_rate
 from mocapd.fitting.types import N_KP
 
@@ -157,8 +163,7 @@ def check_output_path(path: str | Path, option: str, inputs: list[str | Path] = 
     what = foreign_file(p, writes, npz_members=POSES_MEMBERS)
     if what is not None:  # (a calibration, another take's keypoints: replaced without a word)
         own = "a replay's POSES.npz" if writes == "npz" else "an MCAP recording"
-        raise ConfigError(f"{option} {p}: exists and is {what}, not {own}; refusing to overwrite it "
-                          f"(choose another {option})")
+        raise ConfigError(overwrite_refusal(option, p, what, own))
     if (why := write_problem(p.parent)) is not None:
         raise ConfigError(f"{option} {p}: cannot write there ({why})")
     return p

@@ -93,6 +93,13 @@ def foreign_file(path: str | Path, writes: str, *, npz_members: tuple[str, ...] 
     return "a binary file"
 
 
+def overwrite_refusal(option: str, path, what: str, own: str | None = None) -> str:
+    """The message that refuses an output ``option`` naming ``path``, which holds ``what``
+    (:func:`foreign_file`'s answer) instead of ``own``, the kind the option replaces."""
+    return (f"{option} {path}: exists and is {what}" + (f", not {own}" if own else "")
+            + f"; refusing to overwrite it (choose another {option})")
+
+
 def npz_path(out: str | Path) -> Path:
     """The file an ``--out`` of an npz writer names: ``.npz`` appended when the name does not
     end in it (in any case), as the verbs print and write it (``mocapd fit``, ``keypoints``)."""

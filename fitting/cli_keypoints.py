@@ -45,7 +45,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--hfov",
         type=number_arg(float, 1, 179),  # the range the daemon config's hfov_deg allows
         default=None,
-        help="horizontal FOV (deg, 1..179; default 70) when no calibration is given",
+        help=f"horizontal FOV (deg, 1..179; default {DEFAULT_HFOV:g}) when no calibration is given",
     )
     p.add_argument("--overlay", help="write a video with the skeleton drawn on each frame")
     p.add_argument(
@@ -189,7 +189,13 @@ def _check_outputs(args, src: Path) -> tuple[Path, Path | None]:
     numpy had not written, and a folder became ``folder.npz`` beside it). An existing file
     is replaced only when it is an earlier output of the option (a keypoints npz, a video)."""
     from mocapd.daemon.errors import MocapError
-    from mocapd.daemon.writable import foreign_file, npz_path, same_file, write_problem
+    from mocapd.daemon.writable import (
+        foreign_file,
+        npz_path,
+        overwrite_refusal,
+        same_file,
+        write_problem,
+    )
 
     out = Path(args.out).expanduser()
     if out.is_dir():
@@ -211,8 +217,7 @@ def _check_outputs(args, src: Path) -> tuple[Path, Path | None]:
         own = "a keypoints npz" if option == "--out" else "a video"
         what = foreign_file(path, "npz" if option == "--out" else "video", npz_members=KEYPOINTS_MEMBERS)
         if what is not None:
-            raise MocapError(f"{option} {given}: exists and is {what}, not {own}; refusing to overwrite it "
-                             f"(choose another {option})")
+            raise MocapError(overwrite_refusal(option, given, what, own))
     if len(paths) == 2 and same_file(paths[0][2], paths[1][2]):
         raise MocapError("--out and --overlay name the same file")
     return out, (paths[1][2] if len(paths) == 2 else None)
