@@ -274,6 +274,10 @@ class HardwareSink(Sink):
         self.reconnects = 0
         self.sent = 0
         self.safe_offs = 0
+        # ticks whose frame was not written: more than it still queued on the serial link (latest
+        # wins, hardware.LatestWins); a run of them (until a second without one) is logged once
+        self.ticks_skipped_backlog = 0
+        self._backlog_run: dict | None = None
         self._off_applied = False
         self._next_retry = 0.0
         self._connected_at = 0.0
@@ -490,7 +494,14 @@ class HardwareSink(Sink):
                 self.driver.poll_status(now)
                 return
             self.driver.poll_status(now)
-            self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi))
+            if not self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi), now):
+                # the link has not sent the last frame yet: this one waits for no stale one, the
+                # next tick sends the newer target. The safety layer stepped all the same, so
+                # that one is at most max_speed x the time since the last one sent away from
+                # it; last_command stays what was sent (a reconnect resumes from there)
+                self._skipped_backlog(now)
+                return
+            self._backlog_caught_up(now)
             self.last_command = out
             self.sent += 1
             # healthy once it has run clean for longer than its driver takes to find a fault
@@ -508,6 +519,27 @@ class HardwareSink(Sink):
             self._lost(e, now)
         except (SafetyError, ValueError, OverflowError) as e:  # validated at build; refuse and report
             self._error(e)
+
+    def _skipped_backlog(self, now: float) -> None:
+        """A tick not sent for the link's backlog: counted; the first of a run is logged."""
+        self.ticks_skipped_backlog += 1
+        run = self._backlog_run
+        if run is None:
+            run = self._backlog_run = {"since": now, "skipped": 0}
+            b = self.driver.backlog
+            log.warning("output %s: the link does not keep up: %d bytes still queued to go out, more than this "
+                        "tick's %d-byte frame; ticks are skipped until it drains, each sending the newest command "
+                        "(budget: %s)", self.name, b.queued, b.frame, self.budget.line())  # fmt: skip
+        run["skipped"] += 1
+        run["last"] = now
+
+    def _backlog_caught_up(self, now: float) -> None:
+        """A tick sent: a run of skipped ticks ends after a second with none (one line)."""
+        run = self._backlog_run
+        if run is not None and now - run["last"] >= 1.0:
+            self._backlog_run = None
+            log.info("output %s: the link keeps up again: %d tick(s) skipped over %.1f s", self.name,
+                     run["skipped"], run["last"] - run["since"])  # fmt: skip
 
     def _safe_off(self) -> None:
         """Actuators off, once per e-stop (raises what the driver raises)."""
@@ -572,8 +604,8 @@ class HardwareSink(Sink):
             while (not self.safety.at_neutral(1e-6) and self.clock() < deadline
                    and not self.latch.tripped):  # fmt: skip
                 out = self.safety.ease_to_neutral(self.clock())
-                try:
-                    self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi))
+                try:  # (a step skipped for the link's backlog: the next one goes on from it)
+                    self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi), self.clock())
                 except (DeviceError, SafetyError) as e:
                     self._error(e)
                     break
@@ -590,6 +622,7 @@ class HardwareSink(Sink):
         return {**super().stats(), **self.safety.stats(), "estop_reason": self.latch.reason,
                 "connected": self.connected,
                 "reconnects": max(0, self.reconnects - 1), "commands_sent": self.sent,
+                "ticks_skipped_backlog": self.ticks_skipped_backlog,
                 "positions_read": self.positions_read,
                 "bytes_sent": getattr(self.driver.link, "bytes_sent", 0),
                 "link_utilisation": round(self.budget.utilisation, 3)}

@@ -939,11 +939,12 @@ def test_an_estop_during_the_stop_s_ease_to_neutral_ends_it_at_once():
     sent = []
     send = s.driver.send
 
-    def send_then_estop(cmds):
-        send(cmds)
+    def send_then_estop(cmds, now):
+        ok = send(cmds, now)
         sent.append(cmds)
         if len(sent) == 2:
             s.latch.trip("operator")
+        return ok
 
     s.driver.send = send_then_estop
     wire = []

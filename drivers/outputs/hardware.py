@@ -44,6 +44,11 @@ log = logging.getLogger(__name__)
 DEFAULT_BAUD = {"maestro": 115200, "dynamixel": 57600, "ssc32": 9600,
                 "odrive": 1_000_000, "cubemars": 1_000_000, "dbc": 500_000}
 
+# a serial output queue that has not got shorter for this long while ticks wait on it is stuck
+# (LatestWins), or for two 512-byte USB packets' wire time where that is longer (a USB-serial
+# driver counts down a packet when the adapter has taken all of it: at 9600 baud 0.53 s each)
+BACKLOG_STALL_S = 0.5
+
 
 # ------------------------------------------------------------------ transports
 class SerialLink:
@@ -56,6 +61,7 @@ class SerialLink:
         self.bytes_sent = 0
         # pyserial's loop:// hands every byte written back: a wire with no device on it to answer
         self.loopback = url.startswith("loop://")
+        self._counted = False  # the port says how many bytes wait to go out (queued)
 
     def open(self) -> None:
         import serial
@@ -73,6 +79,8 @@ class SerialLink:
                 why = "in use by another process (a second mocapd?): " + why
             raise DeviceNotAvailable(f"serial port {self.url}: {why}") from e
         self._fd = self.serial.fileno() if _plain_posix_port(self.serial) else None
+        # loop://'s out_waiting is its echo not yet read back, not bytes on their way out
+        self._counted = not self.loopback and hasattr(type(self.serial), "out_waiting")
 
     @property
     def is_open(self) -> bool:
@@ -125,6 +133,41 @@ class SerialLink:
                                     "the adapter does not drain)")
             select.select([], [self._fd], [], max(0.0, deadline - now))
 
+    def queued(self) -> int | None:
+        """How many bytes written are still waiting to go out: pyserial's ``out_waiting``
+        (TIOCOUTQ on a POSIX port, ``spy://`` included). None where the port keeps no such
+        count (``socket://``, ``rfc2217://``) or where its count is something else
+        (``loop://``: the bytes not read back yet). What the kernel counts is its driver's: a
+        UART's or USB-serial adapter's buffer in bytes; a USB CDC-ACM port (a Maestro) counts
+        each write still in flight as a whole USB buffer; a pseudo-terminal always says 0
+        (Linux keeps no output count for one). A port that cannot say is a device fault."""
+        if not self.is_open:
+            raise DeviceIOError(f"serial port {self.url} is not open")
+        if not self._counted:
+            return None
+        try:
+            return int(self.serial.out_waiting)
+        except Exception as e:
+            raise DeviceIOError(f"serial port {self.url}: out_waiting failed: {e!r}") from e
+
+    def discard_queued(self) -> int:
+        """Drop what is still queued to go out (pyserial's ``reset_output_buffer``: tcflush
+        TCOFLUSH on a POSIX port), so what is written next goes out at once; bytes the UART or
+        the USB adapter already took still go. Returns how many bytes the port said were
+        queued just before (0: nothing was cut; also where it keeps no count). ``loop://`` is
+        left alone: its buffer is the echo a test reads back. A port that refuses is logged,
+        not raised: the caller (a safe-off) writes all the same."""
+        if not self.is_open or self.loopback:
+            return 0
+        try:
+            n = self.queued() or 0
+            self.serial.reset_output_buffer()
+        except Exception as e:  # noqa: BLE001 - the safe-off is written after this whatever happens
+            log.warning("serial port %s: could not discard the queued output (%s): the safe-off goes out "
+                        "behind it", self.url, e)
+            return 0
+        return n
+
     def read_available(self) -> bytes:
         """What the port received so far (never blocks)."""
         if not self.is_open:
@@ -173,6 +216,55 @@ def _plain_posix_port(port) -> bool:
     except ImportError:  # not a POSIX platform
         return False
     return isinstance(port, Serial) and type(port).write is Serial.write
+
+
+class LatestWins:
+    """Latest wins on a serial wire (:meth:`Driver.send`). Before a tick's frame is written, the
+    bytes still queued to go out are read (:meth:`SerialLink.queued`): more than the frame
+    itself means at least the previous tick's frame has not gone out yet (the link drains
+    slower than the commands come: a slow USB adapter, a throttling controller, an optimistic
+    link budget), and the tick is skipped; the next one sends the newer target. At most about
+    two frames are ever queued, so a command reaches the device within two frames' wire time
+    of being computed, never behind a buffer of stale ones (4 KB at 115200 baud: 350 ms).
+    Where the port keeps no count (None) nothing is skipped.
+
+    A queue that has not got any shorter for ``stall_s`` while ticks are skipped (an adapter
+    that stopped draining, a device holding CTS; default :data:`BACKLOG_STALL_S`, longer at a
+    slow baud rate) is a device fault, as a write that finds the buffer full for the write
+    timeout is: the sink reports it and reconnects. A queue that drains, however slowly, is
+    none. ``now``: the sink's clock."""
+
+    def __init__(self, link: SerialLink, stall_s: float | None = None) -> None:
+        self.link = link
+        self.stall_s = max(BACKLOG_STALL_S, 2 * 512 * 10 / link.baudrate) if stall_s is None else float(stall_s)
+        self.skipped = 0  # ticks skipped, all runs
+        self.queued = 0  # what the last check read
+        self.frame = 0  # the frame it was for
+        self.reset()
+
+    def reset(self) -> None:
+        self._last: int | None = None  # the queue at the last skipped tick of this run
+        self._since = 0.0  # when the queue last got shorter (or the run began)
+        self._run = 0  # ticks skipped in this run
+
+    def admit(self, frame_len: int, now: float) -> bool:
+        q = self.link.queued()
+        self.queued, self.frame = q or 0, frame_len
+        if q is None or q <= frame_len:
+            self.reset()
+            return True
+        if self._last is None or q < self._last:
+            self._since = now
+        self._last = q
+        if now - self._since >= self.stall_s:
+            run = self._run
+            self.reset()
+            raise DeviceIOError(f"serial port {self.link.url}: stuck: {q} bytes queued to go out and none sent for "
+                                f"{self.stall_s * 1000:.0f} ms ({run} tick(s) skipped meanwhile; the adapter does "
+                                "not drain)")
+        self._run += 1
+        self.skipped += 1
+        return False
 
 
 class CanLink:
@@ -314,6 +406,8 @@ class Driver:
         self.index = np.array([c.index for c in self.channels], dtype=np.int64)
         self.baudrate = int(cfg.baudrate or DEFAULT_BAUD[cfg.kind])
         self.link = self._make_link()
+        # latest wins on a serial wire: a tick's frame waits for no stale one (send)
+        self.backlog = LatestWins(self.link) if isinstance(self.link, SerialLink) else None
         # channels the last read_positions found limp by the device's own report (a Maestro's 0:
         # no pulses, after the safe-off or at its start-up): NaN there, an expected state, not a
         # reading gone wrong
@@ -348,6 +442,8 @@ class Driver:
     # lifecycle
     def open(self) -> None:
         self.link.open()
+        if self.backlog is not None:
+            self.backlog.reset()
 
     def close(self) -> None:
         self.link.close()
@@ -358,8 +454,24 @@ class Driver:
     def safe_off(self) -> None:
         """Put the actuators in their safe state (stop, e-stop): torque off / idle / no pulses."""
 
-    def send(self, commands: np.ndarray) -> None:
-        self.link.write(self.encode(commands))
+    def send(self, commands: np.ndarray, now: float) -> bool:
+        """Write one tick's frame; False when it was skipped because more than the frame is still
+        queued to go out (:class:`LatestWins`; the next tick sends the newer target). ``now``:
+        the sink's clock."""
+        frame = self.encode(commands)
+        if not self.backlog.admit(len(frame), now):
+            return False
+        self.link.write(frame)
+        return True
+
+    def _discard_queued(self) -> int:
+        """Before a safe-off: drop the commands still queued to go out, so the off reaches the
+        actuators at once, not behind them (:meth:`SerialLink.discard_queued`). Returns how
+        many bytes were cut (the frame going out then may be cut short)."""
+        n = self.link.discard_queued()
+        if n:
+            log.info("output %s: %d queued byte(s) discarded before the safe-off", self.cfg.sink_name, n)
+        return n
 
     def read_positions(self) -> np.ndarray | None:
         """Where the actuators are, in command units (C,), read from the device after
@@ -433,6 +545,12 @@ class MaestroDriver(Driver):
         return out
 
     def safe_off(self):
+        """Targets 0 (no pulses), after the queued commands are discarded. A command cut short by
+        the discard is dropped: every command byte has its top bit set and no data byte has,
+        so the off's first byte starts a new command. The Maestro flags the cut one as a serial
+        protocol error (bit 4 of its error register; like any error it sends the servos to
+        their home positions, factory "off"), then takes the off."""
+        self._discard_queued()
         zeros = np.zeros(len(self.channels), dtype=np.int64)
         self.link.write(maestro.encode_targets(self.cfg.protocol or "compact", self.index, zeros,
                                                self.cfg.device_number))
@@ -449,7 +567,11 @@ class Ssc32Driver(Driver):
         return ssc32.group_move(self.index, p, t)
 
     def safe_off(self):
-        self.link.write(ssc32.servos_off(self.index))
+        """``#<ch>P0`` for every channel, after the queued moves are discarded; when the discard
+        cut one (it may have gone out in part: ``#3P15``), ESC first, which makes the SSC-32
+        cancel the command it has half read (the off was read as the rest of it)."""
+        cut = self._discard_queued()
+        self.link.write((ssc32.CANCEL if cut else b"") + ssc32.servos_off(self.index))
 
 
 # what a USB serial adapter or a CAN interface adds to a device's reply time
@@ -497,7 +619,27 @@ class DynamixelDriver(Driver):
         self.link.write(dynamixel.sync_torque(self.index.tolist(), True, self.cfg.torque_address))
 
     def safe_off(self):
-        self.link.write(dynamixel.sync_torque(self.index.tolist(), False, self.cfg.torque_address))
+        """Sync Write Torque Enable = 0, after the queued packets are discarded. The discard may
+        cut the packet going out short, and a servo reads a packet by its length field: the
+        bytes after a cut one (the off's) are read as its rest, its CRC fails and it is dropped
+        with them. So when the discard cut anything, the off goes out as many times over as the
+        rest of the longest packet the driver sends (a Sync Write of 4 bytes per servo, less
+        the 7 bytes of header, id and length) can swallow, and once more: whatever a cut packet
+        takes, a whole off follows it, found at its header (byte stuffing keeps the header out
+        of any packet's body). Torque off twice is torque off. A cut within the first 7 bytes
+        leaves the servo a length read from the offs' own header bytes (0xFDFF and more): a
+        servo that refuses a length beyond its buffer goes on to the next header; one that would
+        wait for that many bytes is not helped (not verified on X-series firmware)."""
+        off = dynamixel.sync_torque(self.index.tolist(), False, self.cfg.torque_address)
+        cut = self._discard_queued()
+        self.link.write(off * (self.off_copies() if cut else 1))
+
+    def off_copies(self) -> int:
+        """How many torque-offs follow a discard that cut a packet (:meth:`safe_off`)."""
+        ids = self.index.tolist()
+        off = len(dynamixel.sync_torque(ids, False, self.cfg.torque_address))
+        longest = len(dynamixel.sync_write(self.cfg.goal_address, 4, dict.fromkeys(ids, bytes(4))))
+        return 1 + math.ceil((longest - 7) / off)
 
     def open(self):
         super().open()
@@ -589,9 +731,12 @@ class _CanDriver(Driver):
     def frames(self, commands) -> list[tuple[int, bytes, bool]]:
         raise NotImplementedError
 
-    def send(self, commands):
+    def send(self, commands, now):
+        """Every frame of the tick (never skipped: python-can shows no queue to look at; a full
+        TX queue is waited for, then a fault, in :meth:`CanLink.write`)."""
         for fid, data, ext in self.frames(commands):
             self.link.write(fid, data, ext)
+        return True
 
     def encode(self, commands):  # for budget(): total bits of one tick's frames
         raise NotImplementedError

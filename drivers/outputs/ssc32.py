@@ -25,3 +25,8 @@ def servos_off(channels: Sequence[int]) -> bytes:
     """Stop the pulses of the given channels: ``#<ch>P0`` cancels the move and releases the servo
     (RobotShop support for the SSC-32U; also works on the SSC-32)."""
     return ("".join(f"#{int(ch)}P0" for ch in sorted(channels)) + "\r").encode("ascii")
+
+
+# ESC: the SSC-32 cancels the command it is reading (SSC-32 / SSC-32U manuals); sent before a
+# safe-off that follows a command cut short, which it would otherwise read as the rest of it
+CANCEL = b"\x1b"
