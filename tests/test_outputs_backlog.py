@@ -516,3 +516,16 @@ def test_the_gate_admits_a_frame_behind_at_most_its_own_size_and_faults_only_wit
     assert LatestWins(SerialLink("x", 9600)).stall_s == pytest.approx(2 * 512 * 10 / 9600)
     link.q = None  # a port that keeps no count
     assert g.admit(10, 5.0)
+
+
+def test_the_docs_quote_the_copies_and_the_stall_limit_the_code_uses():
+    """docs/outputs.md: 6 servos at 57600 baud send 3 x 26 bytes of torque-off after a cut (13.5
+    ms), and a queue stalls after 0.5 s, 1.07 s at 9600 baud."""
+    cfg = OutputConfig(kind="dynamixel", port="loop://", baudrate=57600, channels=channels("dynamixel", 6))
+    drv = make_driver(cfg)
+    off = len(dynamixel.sync_torque(list(range(1, 7)), False, 64))
+    ms = 1000 * drv.off_copies() * off * 10 / 57600
+    docs = " ".join((Path(__file__).parent.parent / "docs" / "outputs.md").read_text().split())
+    assert f"57600 baud: {drv.off_copies()} × {off} bytes, {ms:.1f} ms" in docs
+    assert "0.5 s while ticks wait on it" in docs
+    assert f"{LatestWins(SerialLink('x', 9600)).stall_s:.2f} s at 9600" in docs
