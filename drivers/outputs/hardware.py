@@ -17,7 +17,9 @@ which passes every command through :mod:`mocapd.drivers.outputs.safety` and
 :func:`~mocapd.drivers.outputs.safety.check_wire` first.
 
 :func:`link_budget` says whether a rig fits its link at a command rate
-(serial 8N1 = 10 bits per byte; CAN frames with worst-case bit stuffing).
+(serial 8N1 = 10 bits per byte; CAN frames with worst-case bit stuffing). On a serial link
+a tick's frame is skipped while more than itself is still queued to go out (latest wins:
+:class:`LatestWins`), and a serial safe-off discards what is queued before it goes.
 """
 
 from __future__ import annotations
