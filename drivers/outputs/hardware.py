@@ -182,14 +182,19 @@ class SerialLink:
 
     def query(self, request: bytes, timeout: float, done) -> bytes:
         """Send ``request`` and collect the reply: what arrives until ``done(reply)`` says it is
-        complete or ``timeout`` seconds pass (bytes that came before the request are dropped
+        complete or ``timeout`` seconds pass, plus the wire time of the bytes still queued
+        ahead of the request (:meth:`queued`; bytes that came before the request are dropped
         first: stale). On ``loop://`` nothing is sent and b"" comes back: no device answers
         there, and the echo of the request would be read as its reply."""
         if self.loopback:
             return b""
         self.read_available()
+        # the request goes out behind what is still queued (a tick's frame, the connect's
+        # writes on a slow link): the reply cannot start before that has gone, so its wire
+        # time is waited for on top (a status read counted a servo silent that was not)
+        ahead = self.queued() or 0
         self.write(request)
-        buf, deadline = b"", time.monotonic() + timeout
+        buf, deadline = b"", time.monotonic() + timeout + ahead * 10 / self.baudrate
         while True:
             # the port is read once more after the deadline: a process descheduled past it
             # (a loaded host) still takes the reply that came meanwhile (it read nothing, and a
