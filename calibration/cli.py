@@ -84,7 +84,8 @@ def add_arguments(p) -> None:
     pb = sub.add_parser("board", help="write a printable board image (PNG)")
     _board_args(pb, detect=False)
     pb.add_argument("--px-per-square", type=number_arg(int), default=200, help="resolution of the image")
-    pb.add_argument("--out", required=True, help="image to write (.png, .bmp, .tif, .jpg)")
+    pb.add_argument("--out", required=True, help="image to write (.png, .bmp, .tif, .jpg); an existing file is "
+                    "replaced only when it is a board image this command wrote")
 
     ps = sub.add_parser("show", help="print a calibration file (TOML or .qca.txt)")
     ps.add_argument("file")
@@ -106,15 +107,36 @@ MAX_BOARD_SIDE_PX = 32767
 MAX_BOARD_PIXELS = 2**29
 
 
+#: what a board image ``calibrate board`` wrote carries (:func:`~mocapd.daemon.writable.mark_image`):
+#: an existing --out is replaced only when it is one of those
+BOARD_IMAGE_MARK = "mocapd calibrate board"
+
+
 def _board_png(args) -> int:
     import cv2
 
-    from mocapd.calibration.intrinsics import image_out_problem
+    from mocapd.calibration.intrinsics import CalibrationError, image_out_problem
     from mocapd.daemon.errors import ConfigError
+    from mocapd.daemon.writable import (
+        foreign_file,
+        mark_image,
+        overwrite_refusal,
+        replace_atomically,
+        write_problem,
+    )
 
     why = image_out_problem(args.out)
     if why:
         raise ConfigError(f"--out {args.out}: {why}")
+    out = Path(args.out).expanduser()
+    if out.is_dir():
+        raise ConfigError(f"--out {args.out}: is a folder, not an image file")
+    # an earlier board (known by its mark) is replaced; a photo, a scan, any other file is not
+    what = foreign_file(out, "image", image_mark=BOARD_IMAGE_MARK)
+    if what is not None:
+        raise ConfigError(overwrite_refusal("--out", args.out, what, "a board image of mocapd calibrate board"))
+    if (why := write_problem(out.parent, create=False)) is not None:
+        raise ConfigError(f"--out {args.out}: cannot write there ({why})")
     board = _board(args)
     c, r = board.corners
     w, h = ((n + 1) * args.px_per_square + 2 * (args.px_per_square // 2) for n in (c, r))
@@ -123,10 +145,18 @@ def _board_png(args) -> int:
                           f"at most {MAX_BOARD_SIDE_PX} px a side and {MAX_BOARD_PIXELS} pixels "
                           "(give a smaller --px-per-square)")
     img = board.render(px_per_square=args.px_per_square, margin_px=args.px_per_square // 2)
-    if not cv2.imwrite(args.out, img):
-        from mocapd.calibration.intrinsics import CalibrationError
-
-        raise CalibrationError(f"cannot write {args.out}")
+    what_board = f"{board.kind} {c + 1}x{r + 1} squares ({c}x{r} inner corners) of {board.square_m * 1000:g} mm"
+    if board.kind == "charuco":
+        marker = board.marker_m if board.marker_m is not None else 0.75 * board.square_m
+        what_board += f", markers {marker * 1000:g} mm, {board.dictionary}"
+    ok, buf = cv2.imencode(out.suffix.lower(), img)
+    if not ok:
+        raise CalibrationError(f"cannot encode the board as {out.suffix} for {args.out}")
+    data = mark_image(buf.tobytes(), BOARD_IMAGE_MARK, what_board)
+    try:
+        replace_atomically(out, lambda tmp: tmp.write_bytes(data))
+    except OSError as e:
+        raise CalibrationError(f"cannot write {args.out}: {e.strerror or e}") from e
     print(f"wrote {args.out}: {board.kind} {c + 1}x{r + 1} squares ({c}x{r} inner corners); print it so a "
           f"square measures {board.square_m * 1000:g} mm")
     return 0

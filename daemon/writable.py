@@ -1,22 +1,26 @@
 """Output files: whether new files can be written into a folder (tried, not guessed from
 permission bits: root passes those; /proc, read-only mounts and ACLs still refuse), one probe
 for every place that checks an output folder before work starts (config load, replay, fit,
-refine); and the one npz writer of replay's POSES.npz and ``mocapd fit``'s OUT."""
+refine); and the one npz writer of replay's POSES.npz and ``mocapd fit``'s OUT. An image
+mocapd writes can carry a mark (:func:`mark_image`), by which :func:`foreign_file` tells an
+earlier one of them from a user's image of the same name."""
 
 from __future__ import annotations
 
 import io
 import os
+import struct
 import tempfile
 import threading
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 
 from mocapd.daemon.errors import MocapError
 
-__all__ = ["foreign_file", "npz_path", "replace_atomically", "save_npz_deterministic", "same_file", "write_problem"]
+__all__ = ["foreign_file", "image_marked", "mark_image", "npz_path", "replace_atomically", "save_npz_deterministic", "same_file", "write_problem"]
 
 
 def same_file(out: str | Path, other: str | Path | None) -> bool:
@@ -55,13 +59,14 @@ _MCAP_MAGIC = b"\x89MCAP0\r\n"  # (drivers.recording.MAGIC; not imported: that p
 
 
 def foreign_file(path: str | Path, writes: str, *, npz_members: tuple[str, ...] = (),
-                 replace_own: bool = True) -> str | None:
+                 replace_own: bool = True, image_mark: str | None = None) -> str | None:
     """What the file at ``path`` is when an output of kind ``writes`` ("mcap", "npz", "video" or
     "image")
     would destroy something of the user's there (a device node included: the writers' atomic
     rename would replace it); None when writing may go ahead: no file, an
     empty one, or (with ``replace_own``) one of the same kind (an MCAP recording; an npz holding
-    every one of ``npz_members``; an MP4, AVI or MKV video; a PNG or JPEG image). Callers name
+    every one of ``npz_members``; an MP4, AVI or MKV video; a PNG or JPEG image, or with
+    ``image_mark`` only an image that carries that mark, see :func:`mark_image`). Callers name
     the option and refuse."""
     p = Path(path).expanduser()
     try:
@@ -84,13 +89,164 @@ def foreign_file(path: str | Path, writes: str, *, npz_members: tuple[str, ...] 
         if writes == "npz" and replace_own and all(m in names for m in npz_members):
             return None
         return f"an npz with {', '.join(names[:6]) or 'no arrays'}" + (", ..." if len(names) > 6 else "")
-    if head.startswith(b"\x89PNG") or head.startswith(b"\xff\xd8\xff"):
-        return None if writes == "image" and replace_own else "an image"
+    if (fmt := _image_format(head)) is not None:
+        if writes == "image" and replace_own and (
+                image_marked(p, image_mark) if image_mark is not None else fmt in ("png", "jpeg")):
+            return None
+        return "an image"
     if head[4:8] == b"ftyp" or head.startswith(b"RIFF") or head.startswith(b"\x1a\x45\xdf\xa3"):
         return None if writes == "video" and replace_own else "a video"
     if b"\0" not in head and head.decode("utf-8", errors="replace").count("\ufffd") <= 1:
         return "a text file"
     return "a binary file"
+
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+#: the sizes of a BMP's info header (BITMAPCOREHEADER .. BITMAPV5HEADER)
+_BMP_INFO_SIZES = (12, 16, 40, 52, 56, 64, 108, 124)
+#: how far into a PNG or JPEG the mark is looked for (it is written before the pixels)
+_MARK_SEARCH_BYTES = 1 << 16
+
+
+def _image_format(head: bytes) -> str | None:
+    """"png", "jpeg", "bmp" or "tiff" from a file's first bytes; None for anything else."""
+    if head.startswith(_PNG_MAGIC):
+        return "png"
+    if head.startswith(b"\xff\xd8\xff"):
+        return "jpeg"
+    if head[:2] == b"BM" and len(head) >= 18 and int.from_bytes(head[14:18], "little") in _BMP_INFO_SIZES:
+        return "bmp"
+    if head[:4] in (b"II*\0", b"MM\0*"):
+        return "tiff"
+    return None
+
+
+def _bmp_tag(mark: str) -> bytes:
+    return zlib.crc32(mark.encode()).to_bytes(4, "little")
+
+
+def mark_image(data: bytes, mark: str, note: str = "") -> bytes:
+    """An encoded image (``data``: a PNG, JPEG, BMP or TIFF as OpenCV encodes it) that carries
+    ``mark`` (ASCII) where its format keeps a writer's text and image readers skip it: a PNG
+    ``tEXt`` chunk (keyword Software; ``note`` in a second one, keyword Description), a JPEG
+    comment segment, a TIFF ImageDescription tag (a new first directory at the end of the
+    file), or a BMP's two reserved header fields (4 bytes: a CRC-32 of ``mark``; no
+    ``note``). The pixels are untouched. Other data, a BigTIFF and a TIFF that would pass
+    4 GiB are returned as they are. :func:`image_marked` reads the mark back."""
+    text = f"{mark}: {note}" if note else mark
+    fmt = _image_format(data[:32])
+    if fmt == "png" and data[12:16] == b"IHDR":
+        end = 8 + 12 + int.from_bytes(data[8:12], "big")  # after IHDR, which must come first
+
+        def chunk(keyword: str, value: str) -> bytes:
+            body = keyword.encode("latin-1") + b"\0" + value.encode("latin-1", errors="replace")
+            return struct.pack(">I", len(body)) + b"tEXt" + body + struct.pack(">I", zlib.crc32(b"tEXt" + body))
+
+        extra = chunk("Software", mark) + (chunk("Description", note) if note else b"")
+        return data[:end] + extra + data[end:]
+    if fmt == "jpeg":
+        at = 2  # after SOI, and after the JFIF APP0 segment that must follow it
+        if data[2:4] == b"\xff\xe0":
+            at = 4 + int.from_bytes(data[4:6], "big")
+        body = text.encode("latin-1", errors="replace")[:65533]
+        return data[:at] + b"\xff\xfe" + struct.pack(">H", len(body) + 2) + body + data[at:]
+    if fmt == "bmp":
+        return data[:6] + _bmp_tag(mark) + data[10:]
+    if fmt == "tiff":
+        return _tiff_described(data, text.encode("latin-1", errors="replace"))
+    return data
+
+
+def _tiff_described(data: bytes, text: bytes) -> bytes:
+    """``data`` (a classic TIFF) with its first directory copied to the end with an
+    ImageDescription tag (270) of ``text`` and the header pointing to the copy; the old
+    directory stays, unreferenced (every offset in it is absolute: the pixels stay where
+    they are)."""
+    bo = "<" if data[:2] == b"II" else ">"
+    (version, first) = struct.unpack(bo + "HI", data[2:8])
+    if version != 42 or first + 2 > len(data):
+        return data
+    n = struct.unpack(bo + "H", data[first:first + 2])[0]
+    entries = [data[first + 2 + 12 * i:first + 14 + 12 * i] for i in range(n)]
+    next_ifd = data[first + 2 + 12 * n:first + 6 + 12 * n]
+    out = bytearray(data)
+    out += b"\0" * (len(out) % 2)  # (offsets are word aligned)
+    at = len(out)
+    out += text + b"\0" + b"\0" * ((len(text) + 1) % 2)
+
+    def tag(entry: bytes) -> int:
+        return struct.unpack(bo + "H", entry[:2])[0]
+
+    entries = sorted([e for e in entries if tag(e) != 270] + [struct.pack(bo + "HHII", 270, 2, len(text) + 1, at)],
+                     key=tag)  # (a directory's entries ascend by tag)
+    ifd = len(out)
+    out += struct.pack(bo + "H", len(entries)) + b"".join(entries) + next_ifd
+    if len(out) >= 1 << 32:
+        return data
+    out[4:8] = struct.pack(bo + "I", ifd)
+    return bytes(out)
+
+
+def image_marked(path: str | Path, mark: str) -> bool:
+    """Whether the image at ``path`` carries ``mark`` as :func:`mark_image` writes it (a
+    file that cannot be read does not)."""
+    want = mark.encode("latin-1")
+    try:
+        with open(Path(path).expanduser(), "rb") as f:
+            head = f.read(_MARK_SEARCH_BYTES)
+            fmt = _image_format(head)
+            if fmt == "tiff":
+                text = _tiff_description(f, head)
+                return text == want or text.startswith(want + b": ")
+    except OSError:
+        return False
+    if fmt == "bmp":
+        return head[6:10] == _bmp_tag(mark)
+    if fmt == "png":
+        i = 8
+        while i + 8 <= len(head):
+            n, kind = int.from_bytes(head[i:i + 4], "big"), head[i + 4:i + 8]
+            if kind in (b"IDAT", b"IEND"):
+                break
+            if kind == b"tEXt":
+                keyword, _, text = head[i + 8:i + 8 + n].partition(b"\0")
+                if keyword == b"Software" and text == want:
+                    return True
+            i += 12 + n
+        return False
+    if fmt == "jpeg":
+        i = 2
+        while i + 4 <= len(head) and head[i] == 0xFF and head[i + 1] not in (0xD9, 0xDA):  # to EOI or SOS
+            n = int.from_bytes(head[i + 2:i + 4], "big")
+            if head[i + 1] == 0xFE:
+                text = head[i + 4:i + 2 + n]
+                if text == want or text.startswith(want + b": "):
+                    return True
+            i += 2 + n
+        return False
+    return False
+
+
+def _tiff_description(f, head: bytes) -> bytes:
+    """The ImageDescription (tag 270) of a classic TIFF's first directory; b"" without one."""
+    bo = "<" if head[:2] == b"II" else ">"
+    version, first = struct.unpack(bo + "HI", head[2:8])
+    if version != 42:
+        return b""
+    f.seek(first)
+    raw = f.read(2)
+    if len(raw) < 2:
+        return b""
+    n = struct.unpack(bo + "H", raw)[0]
+    table = f.read(12 * n)
+    for i in range(len(table) // 12):
+        tag, kind, count, value = struct.unpack(bo + "HHII", table[12 * i:12 * i + 12])
+        if tag == 270 and kind == 2:
+            if count <= 4:
+                return table[12 * i + 8:12 * i + 8 + count].rstrip(b"\0")
+            f.seek(value)
+            return f.read(min(count, 4096)).rstrip(b"\0")
+    return b""
 
 
 def overwrite_refusal(option: str, path, what: str, own: str | None = None) -> str:

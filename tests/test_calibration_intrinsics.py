@@ -190,6 +190,49 @@ def test_cli_board_refuses_bad_options(tmp_path, capsys, monkeypatch, argv, matc
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("name", ["board.png", "board.jpg", "board.bmp", "board.tif"])
+def test_cli_board_replaces_only_a_board_it_wrote(tmp_path, capsys, name):
+    """--out replaced any file without a word: a photo of the same name, a config. Now an
+    earlier board of this command (known by the mark it writes into the image) is replaced,
+    anything else is refused, untouched, with the shared message."""
+    out = tmp_path / name
+    argv = ["calibrate", "board", "--corners", "5x4", "--px-per-square", "30", "--out", out]
+    assert _cli(capsys, *argv)[0] == 0
+    first = out.read_bytes()
+    assert cv2.imread(str(out)) is not None
+    # a second run over its own board: replaced (a charuco board now, another image)
+    assert _cli(capsys, *argv[:2], "--board", "charuco", *argv[2:])[0] == 0
+    assert out.read_bytes() != first and cv2.imread(str(out)) is not None
+    assert [p.name for p in tmp_path.iterdir()] == [name]  # (no temporary file left)
+
+    photo = np.random.default_rng(0).integers(0, 255, (40, 60, 3), dtype=np.uint8)  # the user's image
+    for mine in (cv2.imencode(out.suffix, photo)[1].tobytes(), b"[daemon]\nlog_level = 'info'\n"):
+        out.write_bytes(mine)
+        rc, err = _cli(capsys, *argv)
+        what = "an image" if mine.startswith((b"\x89PNG", b"\xff\xd8", b"BM", b"II", b"MM")) else "a text file"
+        assert rc == 2 and err == (f"mocapd calibrate: error: --out {out}: exists and is {what}, not a board "
+                                   "image of mocapd calibrate board; refusing to overwrite it (choose another --out)"), err
+        assert out.read_bytes() == mine
+
+
+def test_image_marks_survive_decoding_and_name_their_writer(tmp_path):
+    """mark_image keeps the pixels (each format decodes to the same image) and image_marked
+    tells the mark from another one and from an unmarked image."""
+    from mocapd.daemon.writable import image_marked, mark_image
+
+    img = Board("checkerboard", (4, 3), 0.05).render(px_per_square=20, margin_px=10)
+    for suffix in (".png", ".jpg", ".bmp", ".tif"):
+        plain = cv2.imencode(suffix, img)[1].tobytes()
+        marked, unmarked = tmp_path / f"m{suffix}", tmp_path / f"u{suffix}"
+        marked.write_bytes(mark_image(plain, "mocapd test", "a note"))
+        unmarked.write_bytes(plain)
+        assert np.array_equal(cv2.imread(str(marked), cv2.IMREAD_UNCHANGED),
+                              cv2.imread(str(unmarked), cv2.IMREAD_UNCHANGED)), suffix
+        assert image_marked(marked, "mocapd test"), suffix
+        assert not image_marked(marked, "mocapd other") and not image_marked(marked, "mocapd tes"), suffix
+        assert not image_marked(unmarked, "mocapd test"), suffix
+
+
 def test_cli_intrinsics_refuses_bad_inputs_before_work(tmp_path, capsys):
     board_dir = tmp_path / "cam01"
     board_dir.mkdir()
