@@ -338,7 +338,8 @@ def main(args) -> int:
                          max_frames=args.max_frames, preview=preview)
     if not run.results:
         raise MocapError("the demo processed no frame")
-    poses = save_npz_deterministic(out / "poses.npz", results_to_arrays(run.results, run.cameras))
+    poses = save_npz_deterministic(out / "poses.npz", results_to_arrays(run.results, run.cameras,
+                                                                        gender=run.extra.get("gender")))
     rows = summary_rows(run)
     if not args.no_video:
         body = load_body_model(cfg.fitting.body)

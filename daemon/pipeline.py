@@ -865,6 +865,7 @@ class Pipeline:
         self._fit_box: Mailbox = Mailbox("fit", lossless=lossless)
         self._threads: list[threading.Thread] = []
         self.fitter = None
+        self._body = None  # the fitter's body model, once started
         self._estop_flag = False
 
     # -- set-up ---------------------------------------------------------
@@ -911,6 +912,12 @@ class Pipeline:
                 adapted[key] = new
                 self._adapted = adapted
             return self._adapted[key]
+
+    @property
+    def body(self):
+        """The body model the fitter poses (its ``gender`` says what POSES.npz is of); None
+        before :meth:`start` or with a fitter that has none."""
+        return self._body
 
     def calibration_in_use(self) -> dict:
         """Each calibrated camera's calibration as its latest frame used it (adapted to that

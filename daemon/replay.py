@@ -12,7 +12,10 @@ POSES.npz (written with fixed zip metadata, uncompressed, no pickles):
 ``kp3d_conf (T,26)``, ``timestamps_ns (T,)``, ``tracking (T,)`` (str:
 tracking / lost / reacquired / none), plus ``cameras (C,)``, ``frame``,
 ``mocap_framerate`` and ``gender`` (AMASS-style). One row per frame set; a
-row without a pose holds NaN (and ``tracking`` says why).
+row without a pose holds NaN (and ``tracking`` says why). ``gender`` is the fitting body
+model's (``BodyModel.gender``: a user's SMPL file's ``gender`` key, else its official file
+name, SMPL_FEMALE / basicModel_f_lbs_... and so on; the open body's is "neutral"), and
+"neutral" when the model does not say (the log says so).
 
 ``--max-frames N``: every camera's source stops after N frames, so the pose file,
 the sinks and the recording all get the same N frame sets (the sinks and the
@@ -196,8 +199,10 @@ class ReplayRun:
         return sum(1 for r in self.results if r.pose is not None and r.tracking in ("tracking", "reacquired"))
 
 
-def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float | None = None) -> dict:
-    """The POSES.npz arrays of a replay (see the module docstring)."""
+def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float | None = None,
+                      gender: str | None = None) -> dict:
+    """The POSES.npz arrays of a replay (see the module docstring); ``gender``: the body
+    model's (None, not known: "neutral")."""
     T, C = len(results), len(cameras)
     poses = np.full((T, 72), np.nan)
     trans = np.full((T, 3), np.nan)
@@ -236,7 +241,7 @@ def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float
         "poses": poses, "betas": betas, "trans": trans, "scale": scale, "kp2d": kp2d, "kp2d_conf": kp2d_conf,
         "kp3d": kp3d, "kp3d_conf": kp3d_conf, "timestamps_ns": ts, "tracking": tracking,
         "cameras": np.array(cameras, dtype="<U64"), "frame": np.array(frame, dtype="<U64"),
-        "mocap_framerate": np.array(round(fps, 6)), "gender": np.array("neutral", dtype="<U16"),
+        "mocap_framerate": np.array(round(fps, 6)), "gender": np.array(gender or "neutral", dtype="<U16"),
     }
 
 
@@ -437,10 +442,12 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         timing["startup_s"] = arrived[0] - t0  # models, fitter, the first set through the stages
         timing["result_span_s"] = arrived[-1] - arrived[0]
         timing["recorded_span_s"] = (results[-1].timestamp_ns - results[0].timestamp_ns) * 1e-9
+    body = pipe.body  # (its gender goes into POSES.npz)
     return ReplayRun(results, [c.name for c in cfg.cameras], wall, pipe.stats(), pipe.metrics.summary(),
                      getattr(pipe, "recording_file", None),
                      {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete,
-                      "skipped": skipped, "skipped_depth": skipped_depth, **timing},
+                      "skipped": skipped, "skipped_depth": skipped_depth, **timing,
+                      "gender": getattr(body, "gender", None)},
                      pipe.calibration_in_use())
 
 
@@ -548,7 +555,11 @@ def main(args) -> int:
                          max_frames=args.max_frames, preview=preview, stop=st.event)
     if not run.results:
         raise MocapError("no frame was processed (is the input readable?)")
-    save_npz_deterministic(args.out_poses, results_to_arrays(run.results, run.cameras))
+    gender = run.extra.get("gender")
+    if gender is None:
+        log.info("%s: gender \"neutral\": the body model %s does not say its gender (no gender key, not an "
+                 "official SMPL file name)", args.out_poses, cfg.fitting.body)
+    save_npz_deterministic(args.out_poses, results_to_arrays(run.results, run.cameras, gender=gender))
     print(format_table(summary_rows(run)))
     print(f"poses: {args.out_poses}" + (f"\nrecording: {run.recording}" if run.recording else ""))
     return 0

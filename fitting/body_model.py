@@ -20,7 +20,13 @@ key                 shape / dtype       meaning
 ``keypoint_names``  (26,) str           optional
 ``licence``         str                 optional, free text
 ``provenance``      str                 optional, free text (JSON)
+``gender``          str                 optional: ``"neutral"``, ``"male"`` or ``"female"``
 ==================  ==================  ===========================================
+
+``BodyModel.gender`` is the body's gender when it is known (AMASS's ``gender``: "neutral",
+"male" or "female"), else None: the npz's ``gender`` key; for a user's SMPL file its own
+``gender`` key, else the official file name (:func:`mocapd.fitting.smpl_io.smpl_gender`);
+the open body is ``"neutral"`` (:data:`OPEN_BODY_GENDER`).
 
 Forward pass (SMPL's, numbered as in the code below)::
 
@@ -58,12 +64,18 @@ from mocapd.daemon.errors import ModelError
 from mocapd.fitting.rotations import rotvec_to_rotmat
 from mocapd.fitting.types import HALPE_26, HALPE_BONES, N_JOINTS, N_KP, SMPL_JOINTS, SMPL_PARENTS
 
-__all__ = ["BodyModel", "KeypointPairs", "load_body_model", "save_body_model", "OPEN_BODY_PATH"]
+__all__ = ["BodyModel", "GENDERS", "KeypointPairs", "load_body_model", "save_body_model", "OPEN_BODY_GENDER",
+           "OPEN_BODY_PATH"]
 
 FORMAT_KIND = "mocapd-body-model"
 FORMAT_VERSION = 1
 OPEN_BODY_PATH = Path(__file__).resolve().parent.parent / "models" / "open_body.npz"
 _N_POSE_FEAT = (N_JOINTS - 1) * 9  # 207
+#: the genders a body model can be (AMASS's ``gender`` values; readers pick the SMPL file by it)
+GENDERS = ("neutral", "male", "female")
+#: the open body's: its shape space was sampled over the whole of anny's gender range
+#: (``provenance`` sampling.gender uniform 0..1), so it is neither male nor female
+OPEN_BODY_GENDER = "neutral"
 
 
 @dataclass(frozen=True)
@@ -117,10 +129,14 @@ class BodyModel:
         joint_names=SMPL_JOINTS,
         keypoint_names=HALPE_26,
         meta: dict | None = None,
+        gender: str | None = None,
     ) -> None:
         f = np.float64
         self.name = str(name)
         who = f"body model {self.name!r}"
+        if gender is not None and gender not in GENDERS:
+            raise ModelError(f"{who}: gender must be one of {', '.join(GENDERS)} (or unknown), got {gender!r}")
+        self.gender = gender  # None: not known
         self.v_template = _dense(v_template, f, "v_template", who)
         if self.v_template.ndim != 2 or self.v_template.shape[1] != 3:
             raise ModelError(f"{who}: v_template must be (V, 3), got {self.v_template.shape}")
@@ -488,6 +504,8 @@ class BodyModel:
             if key in self.meta:
                 v = self.meta[key]
                 d[key] = np.array(v if isinstance(v, str) else json.dumps(v))
+        if self.gender is not None:
+            d["gender"] = np.array(self.gender)
         return d
 
     def __repr__(self) -> str:
@@ -578,13 +596,15 @@ def _from_mocapd_npz(d, path: Path) -> BodyModel:
         joint_names=tuple(d["joint_names"]) if "joint_names" in d else SMPL_JOINTS,
         keypoint_names=tuple(d["keypoint_names"]) if "keypoint_names" in d else HALPE_26,
         meta=meta,
+        gender=_str(d, "gender") or None,
     )
 
 
 def load_body_model(name_or_path="open") -> BodyModel:
     """Load a body model.
 
-    ``"open"``: the shipped open body (``models/open_body.npz``). A path: a
+    ``"open"``: the shipped open body (``models/open_body.npz``; gender
+    :data:`OPEN_BODY_GENDER`). A path: a
     mocapd body-model npz, or a user's own SMPL model file (the official
     ``.npz``, or the ``.pkl`` with chumpy objects, read without chumpy), to
     which the SMPL keypoint regressor is added (see
@@ -611,13 +631,16 @@ def load_body_model(name_or_path="open") -> BodyModel:
     except OSError as e:
         raise ModelError(f"{path}: cannot read the body model file ({e})") from e
     try:
-        return _load_file(path, head)
+        model = _load_file(path, head)
     except ModelError as e:  # every message names the file
         if str(e).startswith(str(path)):
             raise
         raise ModelError(f"{path}: {e}") from e
     except (ValueError, TypeError, IndexError, KeyError) as e:  # a malformed file not foreseen
         raise ModelError(f"{path}: not a valid body model ({type(e).__name__}: {e})") from e
+    if str(name_or_path) == "open" and model.gender is None:
+        model.gender = OPEN_BODY_GENDER
+    return model
 
 
 def _load_file(path: Path, head: bytes) -> BodyModel:

@@ -16,6 +16,11 @@ SMPL keys: ``v_template (6890,3)``, ``shapedirs (6890,3,B)``, ``posedirs
 (6890,3,207)``, ``J_regressor (24,6890)``, ``weights (6890,24)``,
 ``kintree_table (2,24)`` (root parent 4294967295), ``f (13776,3)``.
 
+The model's gender (:func:`smpl_gender`): the file's own ``gender`` key when it holds one
+of neutral / male / female (or n / m / f, any case), else the official file names
+(``SMPL_NEUTRAL``, ``SMPL_FEMALE``, ``SMPL_MALE``, ``basicModel_neutral_lbs_...``,
+``basicModel_f_lbs_...``, ``basicmodel_m_lbs_...``, any case and suffix), else unknown (None).
+
 The 26 Halpe keypoints are added from SMPL vertex ids that are well known from
 the smplx package's ``vertex_ids`` table (nose, eyes, ears, toes, heels) and
 the head-top vertex used by several SMPL-based pose datasets; the others are
@@ -27,12 +32,13 @@ from __future__ import annotations
 import io
 import logging
 import pickle
+import re
 from pathlib import Path
 
 import numpy as np
 
 from mocapd.daemon.errors import ModelError
-from mocapd.fitting.body_model import BodyModel, _dense
+from mocapd.fitting.body_model import GENDERS, BodyModel, _dense
 from mocapd.fitting.types import HALPE_INDEX, N_BETAS, N_JOINTS, N_KP
 
 log = logging.getLogger(__name__)
@@ -43,6 +49,7 @@ __all__ = [
     "load_smpl_pkl",
     "read_smpl_pkl",
     "smpl_arrays_to_model",
+    "smpl_gender",
     "smpl_kp_regressor",
 ]
 
@@ -256,6 +263,39 @@ def read_smpl_pkl(path) -> dict:
                          "hold themselves)") from e  # fmt: skip
 
 
+_GENDER_WORDS = {"neutral": "neutral", "n": "neutral", "male": "male", "m": "male", "female": "female",
+                 "f": "female"}
+# the official files' names: SMPL_NEUTRAL / SMPL_FEMALE / SMPL_MALE (.pkl, .npz), and the
+# SMPL website's basicModel_f_lbs_10_207_0_v1.0.0.pkl, basicmodel_m_lbs_10_207_0_v1.1.0.pkl,
+# basicModel_neutral_lbs_10_207_0_v1.0.0.pkl (SMPLify's)
+_GENDER_NAMES = (re.compile(r"smpl_(neutral|female|male)(?![a-z])", re.IGNORECASE),
+                 re.compile(r"basicmodel_(neutral|f|m)_lbs_", re.IGNORECASE))
+
+
+def smpl_gender(d, source=None) -> str | None:
+    """The gender of the SMPL arrays ``d`` read from the file ``source``: its ``gender`` key
+    (neutral / male / female, or n / m / f, any case; another value is said and left aside),
+    else the official file name's, else None (not known)."""
+    try:
+        g = d.get("gender")
+    except ModelError:  # an unreadable member that only names the gender: left out
+        g = None
+    if g is not None:
+        v = g.item() if isinstance(g, np.ndarray) and g.size == 1 else g
+        v = v.decode("latin-1") if isinstance(v, bytes) else v
+        word = _GENDER_WORDS.get(v.strip().lower()) if isinstance(v, str) else None
+        if word is not None:
+            return word
+        log.warning("%s: gender %r is none of %s; told by the file name if it is an official one",
+                    source or "SMPL model", v, "/".join(GENDERS))  # fmt: skip
+    if source is not None:
+        stem = Path(source).name
+        for pat in _GENDER_NAMES:
+            if m := pat.match(stem):
+                return _GENDER_WORDS[m.group(1).lower()]
+    return None
+
+
 def load_smpl_pkl(path) -> BodyModel:
     """Load an official SMPL ``.pkl`` as a :class:`BodyModel` with the Halpe-26 regressor."""
     path = Path(path)
@@ -330,4 +370,5 @@ def smpl_arrays_to_model(d: dict, name: str = "smpl", source=None) -> BodyModel:
         posedirs=pd,
         name=name,
         meta=meta,
+        gender=smpl_gender(d, source),
     )

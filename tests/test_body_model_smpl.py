@@ -452,3 +452,82 @@ def test_an_smpl_file_without_posedirs_is_said(tmp_path, smpl_arrays, caplog):
     with caplog.at_level("WARNING", logger="mocapd.fitting.smpl_io"):
         load_body_model(pkl)
     assert any("basicModel_m_nopose.pkl: no posedirs" in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.parametrize("name,key,want", [
+    ("SMPL_FEMALE.npz", None, "female"),
+    ("SMPL_MALE.npz", None, "male"),
+    ("smpl_neutral.npz", None, "neutral"),
+    ("SMPL_FEMALE.pkl", None, "female"),
+    ("basicModel_f_lbs_10_207_0_v1.0.0.pkl", None, "female"),
+    ("basicmodel_m_lbs_10_207_0_v1.1.0.pkl", None, "male"),
+    ("basicModel_neutral_lbs_10_207_0_v1.0.0.pkl", None, "neutral"),
+    ("my_body.npz", np.array("female"), "female"),
+    ("my_body.pkl", "Male", "male"),
+    ("SMPL_MALE.npz", np.array(b"f"), "female"),  # the file's own key wins over its name
+    ("my_body.npz", None, None),
+    ("SMPL_MALES.npz", None, None),  # (not an official name)
+    ("basicModel_m_nopose.pkl", None, None),
+])
+def test_an_smpl_file_says_its_gender_by_its_key_else_its_official_name(tmp_path, smpl_arrays, name, key, want):
+    """Replay's POSES.npz said "neutral" whatever SMPL file was fitted; the model knows its
+    gender now where the file tells it, and keeps it through mocapd's own npz format."""
+    from mocapd.fitting.body_model import save_body_model
+
+    arrays = dict(smpl_arrays) if key is None else dict(smpl_arrays, gender=key)
+    path = tmp_path / name
+    if name.endswith(".pkl"):
+        _write_pkl(path, arrays)
+    else:
+        np.savez(path, **arrays)
+    m = load_body_model(path)
+    assert m.gender == want
+    again = load_body_model(save_body_model(m, tmp_path / "ours.npz"))
+    assert again.gender == want
+
+
+def test_a_gender_key_of_another_value_is_said_and_the_name_tells(tmp_path, smpl_arrays, caplog):
+    np.savez(tmp_path / "SMPL_FEMALE.npz", **dict(smpl_arrays, gender=np.array("unknown")))
+    with caplog.at_level("WARNING", logger="mocapd.fitting.smpl_io"):
+        m = load_body_model(tmp_path / "SMPL_FEMALE.npz")
+    assert m.gender == "female"
+    assert any("gender 'unknown' is none of neutral/male/female" in r.getMessage() for r in caplog.records)
+    bad = make_toy_body().to_arrays()
+    bad["gender"] = np.array("f")  # mocapd's own format: one of the three words, or no key
+    np.savez(tmp_path / "ours.npz", **bad)
+    with pytest.raises(ModelError, match=r"ours\.npz: .*gender must be one of neutral, male, female.*'f'"):
+        load_body_model(tmp_path / "ours.npz")
+
+
+def test_the_open_body_is_neutral():
+    """Its shape space spans anny's whole gender range (provenance: sampling.gender 0..1)."""
+    import json
+
+    m = load_body_model("open")
+    assert m.gender == "neutral"
+    assert json.loads(m.meta["provenance"])["sampling"]["gender"] == ["uniform", 0.0, 1.0]
+
+
+@pytest.mark.parametrize("name,want", [("SMPL_FEMALE.npz", "female"), ("my_body.npz", "neutral")])
+def test_replay_poses_npz_carries_the_fitted_models_gender(tmp_path, smpl_arrays, monkeypatch, caplog, name, want):
+    """POSES.npz's gender is the body model's (it was "neutral" always); a model that does not
+    say is written "neutral", and the log says why."""
+    import mocapd.daemon.replay as rp
+    from mocapd.daemon.cli import build_parser
+    from tests.daemon_fakes import FakeFitter, FakeRig, FakeSink, make_components
+
+    np.savez(tmp_path / name, **smpl_arrays)
+    fitter = FakeFitter()
+    fitter.body = load_body_model(tmp_path / name)
+    monkeypatch.setattr(rp, "default_components", lambda: make_components(
+        FakeRig(fps=30, n_frames=5, file_time=True), [FakeSink()], fitter=fitter))
+    vid = tmp_path / "cam01.mp4"
+    vid.write_bytes(b"")
+    out = tmp_path / "poses.npz"
+    args = build_parser("replay").parse_args(["replay", str(vid), "--no-outputs", "--out-poses", str(out)])
+    with caplog.at_level("INFO", logger="mocapd.replay"):
+        assert rp.main(args) == 0  # (the verb's main: the CLI's log set-up is not under test)
+    with np.load(out) as z:
+        assert str(z["gender"]) == want and len(z["poses"]) == 5
+    said = [r.getMessage() for r in caplog.records if "does not say its gender" in r.getMessage()]
+    assert len(said) == (want == "neutral" and name == "my_body.npz")
