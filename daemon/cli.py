@@ -60,10 +60,14 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
 
 
 def setup_logging(verbose: bool = False, level: str = "info") -> None:
-    """journald-friendly: one line per record, no timestamps (journald adds them)."""
+    """journald-friendly: one line per record, no timestamps (journald adds them), on the
+    stderr of the moment (:mod:`mocapd.daemon.logsetup`: called again, it replaces its
+    handler, and leaves other handlers alone)."""
+    from mocapd.daemon import logsetup
+
     lvl = logging.DEBUG if verbose else getattr(logging, level.upper(), logging.INFO)
-    fmt = "%(levelname)s %(name)s: %(message)s"
-    logging.basicConfig(level=lvl, format=fmt, stream=sys.stderr, force=True)
+    logsetup.install(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    logging.getLogger().setLevel(lvl)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -74,9 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     if not args.verb:
         parser.print_help()
         return 2
-    setup_logging(args.verbose)
+    from mocapd.daemon import logsetup
     from mocapd.daemon.errors import MocapError
 
+    level = logging.getLogger().level
+    setup_logging(args.verbose)
     try:
         return int(_load(args.verb).main(args) or 0)
     except MocapError as e:
@@ -87,6 +93,9 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # `mocapd status | head`: the reader left; no traceback
         _quiet_stdout()
         return 141  # 128 + SIGPIPE, as a shell reports it
+    finally:  # the root logger as it was (a caller in this process, a test, keeps its own)
+        logsetup.uninstall()
+        logging.getLogger().setLevel(level)
 
 
 def _quiet_stdout() -> None:

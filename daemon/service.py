@@ -37,12 +37,12 @@ import os
 import select
 import signal
 import socket
-import sys
 import threading
 import time
 from contextlib import contextmanager
 from pathlib import Path
 
+from mocapd.daemon import logsetup
 from mocapd.daemon.config import Config, load_config
 from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.daemon.notify import Notifier
@@ -94,12 +94,9 @@ def set_log_level(level: int) -> None:
 
 
 def setup_service_logging(level: str = "info", verbose: bool = False) -> None:
-    h = logging.StreamHandler(sys.stderr)
-    h.setFormatter(JournalFormatter(bool(os.environ.get("JOURNAL_STREAM"))))
-    root = logging.getLogger()
-    for old in list(root.handlers):
-        root.removeHandler(old)
-    root.addHandler(h)
+    """The daemon's stderr handler (:mod:`mocapd.daemon.logsetup`, in place of the CLI's),
+    with syslog priorities under systemd, and its level."""
+    logsetup.install(JournalFormatter(bool(os.environ.get("JOURNAL_STREAM"))))
     set_log_level(logging.DEBUG if verbose else getattr(logging, level.upper(), logging.INFO))
 
 

@@ -81,3 +81,54 @@ def test_output_into_a_closed_pipe_ends_quietly(tmp_path):
     cmd = f"{sys.executable} -m mocapd.daemon.cli calibrate show {path} --json | head -c 20"
     r = subprocess.run(cmd, shell=True, capture_output=True, text=True, timeout=60)
     assert len(r.stdout) == 20 and "Traceback" not in r.stderr and "BrokenPipe" not in r.stderr, r.stderr
+
+
+def test_the_clis_log_lines_go_to_the_stderr_of_the_moment_and_no_handler_outlives_main(monkeypatch):
+    """A loaded full test run printed "--- Logging error ---": cli.main's logging.basicConfig
+    put a StreamHandler bound to the sys.stderr of that call (a test's capture, closed after
+    the test) on the root logger for good, so any later record, from any thread, was written
+    into a closed stream. Now the handler writes to sys.stderr as it is at each record, is one
+    however often main (and the daemon's set-up, as `mocapd run` does) installs it, and main
+    takes it off again: the root logger is as it was, other handlers included."""
+    import io
+    import logging
+    import threading
+    import types
+
+    from mocapd.daemon import cli
+    from mocapd.daemon.logsetup import StderrHandler
+    from mocapd.daemon.service import setup_service_logging
+
+    root = logging.getLogger()
+    before = (list(root.handlers), root.level)
+    seen = []
+
+    def verb_main(args):
+        if args.daemon:  # as `mocapd run` does after the CLI's own set-up
+            setup_service_logging("info")
+        seen.append(sum(isinstance(h, StderrHandler) for h in root.handlers))
+        logging.getLogger("mocapd.test").warning("line %d", len(seen))
+        return 0
+
+    verb = types.ModuleType("mocapd_test_verb")
+    verb.add_arguments = lambda p: p.add_argument("--daemon", action="store_true")
+    verb.main = verb_main
+    monkeypatch.setitem(sys.modules, "mocapd_test_verb", verb)
+    monkeypatch.setitem(VERBS, "test-verb", ("mocapd_test_verb", "this test's verb"))
+    monkeypatch.delenv("JOURNAL_STREAM", raising=False)
+    first, second, later = io.StringIO(), io.StringIO(), io.StringIO()
+    monkeypatch.setattr(sys, "stderr", first)
+    assert cli.main(["test-verb"]) == 0
+    assert first.getvalue() == "WARNING mocapd.test: line 1\n"
+    first.close()  # (pytest closes a test's capture after it)
+    monkeypatch.setattr(sys, "stderr", second)
+    assert cli.main(["test-verb", "--daemon"]) == 0
+    assert second.getvalue() == "WARNING mocapd.test: line 2\n"  # once, and not into the closed stream
+    second.close()
+    monkeypatch.setattr(sys, "stderr", later)
+    t = threading.Thread(target=lambda: logging.getLogger("mocapd.test").warning("a thread, after main"))
+    t.start()
+    t.join()
+    assert "Logging error" not in later.getvalue(), later.getvalue()
+    assert seen == [1, 1]
+    assert (list(root.handlers), root.level) == before
