@@ -250,6 +250,59 @@ def test_sighup_reloads_a_good_config_and_keeps_the_old_on_a_bad_one(tmp_path, c
     assert "fitting.itres" in caplog.text and "unknown key" in caplog.text
 
 
+def test_a_reload_says_where_each_file_sinks_take_goes_once_and_warns_once(tmp_path, caplog, capsys):
+    """"take.npz exists (an earlier take)" was seen twice around a reload: the same warning at
+    the start and again at each reload (naming the same file when no pose came in between: the
+    take before left no file). Each move is said once (one record, one line on stderr, with
+    logging set up in this process as `mocapd run` does), as a warning the first time for a
+    path and at info after that."""
+    import logging
+
+    from mocapd.daemon import logsetup
+    from mocapd.daemon.cli import setup_logging
+    from mocapd.daemon.service import setup_service_logging
+    from mocapd.daemon.sinks import build_sinks
+
+    for name in ("take.bvh", "take.npz"):
+        (tmp_path / name).write_bytes(b"yesterday's")
+    outputs = "".join(f'\n[[outputs]]\nkind = "{k}"\npath = "{tmp_path / n}"\n'
+                      for k, n in (("bvh", "take.bvh"), ("amass", "take.npz")))
+    cfg = write_cfg(tmp_path / "m.toml", extra=outputs)
+    svc = Service(cfg, dataclasses.replace(make_components(FakeRig(fps=100), []), build_sinks=build_sinks),
+                  Notifier(env={}))
+
+    def moves(name: str) -> list[logging.LogRecord]:
+        return [r for r in caplog.records if r.getMessage().startswith(f"{tmp_path / name} exists (an earlier take)")]
+
+    def script():
+        assert svc.started.wait(5)
+        for n in (1, 2, 3):  # the start's take, then each reload's
+            assert wait_until(lambda n=n: all(len(moves(x)) >= n for x in ("take.bvh", "take.npz")), 5)
+            if n < 3:
+                kill(signal.SIGHUP)
+                assert wait_until(lambda n=n: svc.reloads == n, 5)
+        time.sleep(0.2)  # (a second record would come meanwhile)
+        kill(signal.SIGTERM)
+
+    root = logging.getLogger()
+    level = root.level
+    setup_logging()
+    setup_service_logging("info")
+    try:
+        t = in_thread(script)
+        assert svc.run() == 0
+        t.join(5)
+    finally:
+        logsetup.uninstall()
+        root.setLevel(level)
+    err = capsys.readouterr().err
+    for name in ("take.bvh", "take.npz"):
+        said = moves(name)
+        assert [r.levelname for r in said] == ["WARNING", "INFO", "INFO"], [r.getMessage() for r in said]
+        lines = [ln for ln in err.splitlines() if f"{name} exists (an earlier take)" in ln]
+        assert lines == [f"{r.levelname} mocapd.drivers.outputs.takes: {r.getMessage()}" for r in said], err
+
+
 def test_a_reload_whose_build_fails_unexpectedly_keeps_the_daemon_running(tmp_path, caplog):
     """A config that validates but whose pipeline cannot be built (a part raising something
     no check names, e.g. a ZeroDivisionError in a driver): the reload is refused, the old

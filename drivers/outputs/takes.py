@@ -2,24 +2,33 @@
 
 A BVH or AMASS sink whose ``path`` already exists (the take before a SIGHUP reload, a
 restart of the service, yesterday's session) writes beside it instead: ``walk.bvh`` ->
-``walk-2.bvh``, ``walk-3.bvh``, ... (the first free number), and says so in the log. An
-AMASS take also reserves its name while it is written (its journal, ``walk.npz.partial``),
-and its next take after ``max_take_s`` (a rotation) takes the next free name the same way.
+``walk-2.bvh``, ``walk-3.bvh``, ... (the first free number), and says so in the log: a
+warning the first time for that path in this process, at info after that (each reload moves
+the take again, and a take that got no pose before a reload left no file, so the next one
+goes to the same name: the same warning again and again said nothing new). An AMASS take
+also reserves its name while it is written (its journal, ``walk.npz.partial``), and its next
+take after ``max_take_s`` (a rotation) takes the next free name the same way (at info).
 """
 
 from __future__ import annotations
 
 import logging
+import os
+import threading
 from pathlib import Path
 
 log = logging.getLogger(__name__)
+
+_warned: set[str] = set()  # the paths whose move this process has warned about
+_warned_lock = threading.Lock()
 
 
 def take_path(path: Path, reserve: str = "", self_reserved: Path | None = None, warn: bool = True) -> Path:
     """``path`` when it is free, else the first free ``<stem>-<n><suffix>`` (n >= 2). Free:
     nothing there, nor (with ``reserve``) at the name + ``reserve`` (a take being written),
-    unless that is ``self_reserved`` (the caller's own). ``warn`` False: the move is expected
-    (a rotation's next take), logged at info."""
+    unless that is ``self_reserved`` (the caller's own). The move is logged, as a warning the
+    first time for ``path`` in this process, else (and with ``warn`` False: expected, a
+    rotation's next take) at info."""
 
     def taken(p: Path) -> bool:
         if p.exists():
@@ -34,6 +43,11 @@ def take_path(path: Path, reserve: str = "", self_reserved: Path | None = None, 
     n = 2
     while taken(p := path.with_name(f"{path.stem}-{n}{path.suffix}")):
         n += 1
+    if warn:
+        with _warned_lock:
+            key = os.path.abspath(path)
+            warn = key not in _warned
+            _warned.add(key)
     log.log(logging.WARNING if warn else logging.INFO, "%s exists (an earlier take): this take goes to %s",
             path, p.name)  # fmt: skip
     return p
