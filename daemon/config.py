@@ -338,7 +338,8 @@ class OutputConfig(Section):
     token: str | None = Field(None, description="websocket: clients must send this token (?token=... or Bearer)")
     path: str | None = Field(None, description="file sinks: output path")
     fps: float | None = Field(None, gt=0, description="file sinks: frame rate written (default: from timestamps)")
-    gender: Literal["neutral", "male", "female"] = Field("neutral", description="amass: gender field")
+    gender: Literal["neutral", "male", "female"] | None = Field(
+        None, description="amass: gender field (default: the fitting body model's, \"neutral\" where it does not say)")
     max_take_s: float = Field(
         900.0, ge=0, le=86400, description="amass: a take spanning this many seconds of pose time is closed (its npz "
         "written) and the poses go on in the next take name; writing an npz holds ~2 KB a frame (900 s at 60 fps: "

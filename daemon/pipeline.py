@@ -1006,6 +1006,8 @@ class Pipeline:
         self._sinks = list(self.comp.build_sinks([o for o in c.outputs if o.enabled], c.outputs_dir()))
         for s in self._sinks:  # replay --fast: the file sinks keep every pose (submit waits)
             s.lossless = self.lossless
+            if hasattr(s, "body_gender"):  # an AMASS take is of the body model that is fitted
+                s.body_gender = getattr(self._body, "gender", None)
         self._fanout = self.comp.make_fanout(self._sinks)
         self._fanout.start()
         if c.recording.enabled or self.recording_path is not None:

@@ -531,3 +531,30 @@ def test_replay_poses_npz_carries_the_fitted_models_gender(tmp_path, smpl_arrays
         assert str(z["gender"]) == want and len(z["poses"]) == 5
     said = [r.getMessage() for r in caplog.records if "does not say its gender" in r.getMessage()]
     assert len(said) == (want == "neutral" and name == "my_body.npz")
+
+
+@pytest.mark.parametrize("configured,want", [(None, "female"), ("male", "male")])
+def test_an_amass_output_says_the_fitted_models_gender_unless_its_own_is_set(tmp_path, smpl_arrays, configured,
+                                                                            want):
+    """An ``amass`` output's takes said the config's ``gender`` (default "neutral") whatever body
+    was fitted; now the body model's, unless the output sets its own."""
+    import dataclasses
+
+    from mocapd.daemon.pipeline import Pipeline
+    from mocapd.daemon.sinks import build_sinks
+    from tests.daemon_fakes import FakeFitter, FakeRig, config, make_components
+
+    np.savez(tmp_path / "SMPL_FEMALE.npz", **smpl_arrays)
+    fitter = FakeFitter()
+    fitter.body = load_body_model(tmp_path / "SMPL_FEMALE.npz")
+    out = {"kind": "amass", "path": str(tmp_path / "take.npz")} | ({"gender": configured} if configured else {})
+    comp = dataclasses.replace(make_components(FakeRig(fps=30, n_frames=5, file_time=True), fitter=fitter),
+                               build_sinks=build_sinks)
+    pipe = Pipeline(config(1, tmp=tmp_path, outputs=[out]), comp, lossless=True)
+    pipe.start()
+    try:
+        assert pipe.wait_done(20)
+    finally:
+        pipe.stop(3)
+    with np.load(tmp_path / "take.npz") as z:
+        assert str(z["gender"]) == want and len(z["poses"]) == 5

@@ -4,7 +4,7 @@ Keys: ``poses`` (T, 72) local axis-angle (SMPL order, radians), ``trans``
 (T, 3) metres, ``betas`` (B,) (the body model's B, 10 for the open body and SMPL; the median over the sequence: a streaming fit
 settles its shape over the first frames), ``mocap_framerate``
 (float: the uniform time grid's rate, :mod:`timegrid`, ``fps`` or from the timestamps),
-``gender`` (str). Extra keys readers can ignore: ``betas_per_frame`` (T, B), ``timestamps_ns``
+``gender`` (str: the output's ``gender``, else the fitting body model's, else "neutral"). Extra keys readers can ignore: ``betas_per_frame`` (T, B), ``timestamps_ns``
 (T,), ``scale`` (T,) (mocapd's global scale: posed point = scale * model point + trans; 1.0 for
 plain SMPL), ``tracking`` (T,) str, ``filled`` (T,) bool (a grid slot no pose fell in,
 interpolated). Non-finite poses are skipped.
@@ -448,13 +448,20 @@ class AmassSink(EventSink):
         super().__init__(cfg.sink_name, max(cfg.queue, 64))
         self.base = path
         self.path = path
-        self.fps, self.gender = cfg.fps, cfg.gender
+        self.fps, self.gender = cfg.fps, cfg.gender  # None: the body model's (body_gender)
+        # the fitting body model's gender (BodyModel.gender), set by the pipeline before start
+        self.body_gender: str | None = None
         self.writer: AmassWriter | None = None
         self._last = (0, 0, 0)  # (frames, skipped, lost) of the last closed take
         self._recovery: threading.Thread | None = None
         self.max_take_ns = round(cfg.max_take_s * 1e9)  # 0: one take until close
         self._closing: threading.Thread | None = None  # the npz of the take before, being written
         self.rotations = 0  # takes closed at max_take_s
+
+    def take_gender(self) -> str:
+        """The take's ``gender``: the output's ``gender`` when configured, else the fitting body
+        model's, else "neutral"."""
+        return self.gender or self.body_gender or "neutral"
 
     def _open(self) -> None:
         # leftovers of a crash: the small ones (empty ones, short takes) before the new take
@@ -465,7 +472,7 @@ class AmassSink(EventSink):
         if self._recovery is None or not self._recovery.is_alive():
             self._recovery = threading.Thread(target=self._recover, name=f"{self.name}-recover", daemon=True)
             self._recovery.start()
-        self.writer = AmassWriter(self.base, self.fps, self.gender)
+        self.writer = AmassWriter(self.base, self.fps, self.take_gender())
         self.path = self.writer.path
 
     def _recover(self) -> None:
@@ -499,7 +506,7 @@ class AmassSink(EventSink):
             return
         self._join_closing()  # one take's npz at a time: the memory stays one take's
         try:
-            nxt = AmassWriter(self.base, self.fps, self.gender, next_take=True)
+            nxt = AmassWriter(self.base, self.fps, self.take_gender(), next_take=True)
         except (MocapError, OSError) as e:
             self._error(e)
             log.warning("sink %s: cannot open the next take (%s); %s goes on", self.name, e, w.path.name)
