@@ -161,6 +161,8 @@ COUNTERS: dict[str, tuple[str, list[str]]] = {
     "mocapd_poses_published": ("poses handed to the sinks", []),
     "mocapd_swaps": ("left/right label swaps of one view undone before triangulation", ["camera", "group"]),
     "mocapd_jumps": ("3D keypoints held out of a frame: they jumped farther than a body part can move", []),
+    "mocapd_other_person": ("frame sets a camera's view was left out of the fusion: it followed another person "
+                            "than the rig's (several people in view)", ["camera"]),
 }
 
 
@@ -180,6 +182,8 @@ def counter_values(s: dict) -> dict[str, dict[tuple, float]]:
         cam, _, group = key.rpartition(":")
         out["mocapd_swaps"][(cam, group)] = v
     out["mocapd_jumps"][()] = s.get("jumps", 0)
+    for cam, v in s.get("other_person", {}).items():
+        out["mocapd_other_person"][(cam,)] = v
     return out
 
 
@@ -330,6 +334,9 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     jumps = sum(v for _, v in m.get("mocapd_jumps_total", []))
     if jumps:
         lines.append(f"jumps held out: {int(jumps)} keypoints")
+    other = {lb["camera"]: v for lb, v in m.get("mocapd_other_person_total", []) if v}
+    if other:
+        lines.append("other person (sets left out): " + ", ".join(f"{c} {int(v)}" for c, v in sorted(other.items())))
     sinks: dict[str, dict[str, float]] = collections.defaultdict(dict)
     for lb, v in m.get("mocapd_sink_stat", []):
         sinks[lb["sink"]][lb["stat"]] = v

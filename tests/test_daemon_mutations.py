@@ -304,6 +304,30 @@ def test_the_scrape_exports_swaps_per_camera_and_group_and_the_jumps():
     assert "swaps" not in quiet and "jumps" not in quiet
 
 
+def test_the_scrape_exports_the_sets_each_camera_followed_another_person():
+    """Several people in view: the sets each view was left out of for following someone else
+    than the rig's person (``stats()["other_person"]``), per camera, carried over a reload, and
+    a line of `mocapd status` while any is non-zero."""
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    m1 = PipelineMetrics(lambda: {"other_person": {"cam01": 3, "cam03": 0}})
+    m2 = PipelineMetrics(lambda: {"other_person": {"cam01": 1, "cam03": 9, "cam04": 0}})
+    m2.carry_over(m1)
+    s = _samples(m2.registry)
+    assert s[("mocapd_other_person_total", (("camera", "cam01"),))] == 4
+    assert s[("mocapd_other_person_total", (("camera", "cam03"),))] == 9
+    assert s[("mocapd_other_person_total", (("camera", "cam04"),))] == 0
+
+    def table(reg):
+        return format_status(parse_exposition(generate_latest(reg).decode()))
+
+    assert "other person (sets left out): cam01 4, cam03 9\n" in table(m2.registry) + "\n"
+    assert "other person" not in table(PipelineMetrics(lambda: {"other_person": {"cam01": 0}}).registry)
+    assert "other person" not in table(PipelineMetrics(lambda: {}).registry)
+
+
 def test_the_scrape_exports_each_camera_counter_under_its_own_name_and_the_state_none():
     from mocapd.daemon.metrics import PipelineMetrics
 
