@@ -113,6 +113,8 @@ def choose_views(
     prefer_radius_m: float = 0.3,
     aim: np.ndarray | None = None,
     switch: bool = True,
+    avoid: np.ndarray | None = None,
+    avoid_radius_m: float = 0.3,
     tol_frac: float = 0.05,
     min_tol_px: float = 15.0,
     min_points: int = 4,
@@ -126,8 +128,10 @@ def choose_views(
     the largest whose centre is within ``prefer_radius_m`` of it, so the rig keeps its
     person while another is seen by more views; else (start, re-acquisition, or the followed
     person not seen consistently, with ``switch``) the largest, ties to the one nearest
-    ``aim`` (the rig's :func:`aim_point`), then to the smallest error. None when no two views
-    agree, or (``switch=False``) none that agree are near ``prefer``.
+    ``aim`` (the rig's :func:`aim_point`), then to the smallest error. With ``avoid`` (world
+    metres: the person followed so far, when the operator asks for another) a set whose centre
+    is within ``avoid_radius_m`` of it is never chosen. None when no two views agree (on anyone
+    but ``avoid``), or (``switch=False``) none that agree are near ``prefer``.
     """
     uv = np.asarray(uv, np.float64)
     conf = np.asarray(conf, np.float64)
@@ -146,6 +150,8 @@ def choose_views(
         if len(found) == 1 and len(found[0][0]) == len(seen):
             break  # every view agrees: the common case, one triangulation
     found = [f for f in found if np.isfinite(f[1]).all()]
+    if avoid is not None and np.isfinite(avoid).all():
+        found = [f for f in found if np.linalg.norm(f[1] - avoid) > avoid_radius_m]
     if not found:
         return None
 

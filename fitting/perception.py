@@ -22,7 +22,14 @@ timings) out.
 * a calibrated rig can hand a view the region of the person the other views
   follow (:meth:`PersonKeypointDetector.redirect`, from
   ``mocapd.daemon.pipeline``'s person check): the next frame is inferred there,
-  instead of the view's own region or a detection.
+  instead of the view's own region or a detection;
+* the operator's switch (``mocapd person --next``) asks every view to look for
+  someone else (:meth:`PersonKeypointDetector.look_elsewhere`): the next frame
+  runs the person detector on the whole image and follows the most confident,
+  larger person that is not in the region given (the person followed so far);
+  with nobody else detected it keeps its region. ``mocapd person --reacquire``
+  forgets the view's person (:meth:`PersonKeypointDetector.restart`): the next
+  frame picks by the start rule.
 """
 
 from __future__ import annotations
@@ -46,6 +53,12 @@ from mocapd.fitting.types import HALPE_INDEX, Keypoints2p5D
 log = logging.getLogger(__name__)
 
 HIP, L_HIP, R_HIP = HALPE_INDEX["hip"], HALPE_INDEX["l_hip"], HALPE_INDEX["r_hip"]
+# look_elsewhere: the detection nearest the region to avoid, within this fraction of its size,
+# is the person avoided; any other this near is too (a second box on the same body). On
+# Pose2Sim's Demo_MultiPerson a person's own detection lies within 0.11 of the region the rig
+# projects for it, and two people stand 0.2 to 0.3 of a region apart
+SAME_PERSON_FRAC = 0.25
+DUPLICATE_FRAC = 0.08
 
 
 class PersonKeypointDetector:
@@ -111,7 +124,10 @@ class PersonKeypointDetector:
         self.losses = 0
         self.missed = 0  # consecutive frames without the person
         self.redirects = 0
-        self._redirect: Roi | None = None
+        self.elsewhere = 0  # look_elsewhere requests that found someone else
+        # what the coordinator handed over for the next frame: ("redirect", roi),
+        # ("elsewhere", roi to avoid or None), ("restart", None); a later one replaces it
+        self._redirect: tuple[str, Roi | None] | None = None
 
     def redirect(self, roi: Roi) -> None:
         """Follow the person in ``roi`` from the next frame on (the rig's person, seen by the
@@ -120,7 +136,36 @@ class PersonKeypointDetector:
         :meth:`process`: the region is handed over under a lock, never lost to the frame's
         take of the one before."""
         with self._redirect_lock:
-            self._redirect = roi
+            self._redirect = ("redirect", roi)
+
+    def look_elsewhere(self, avoid: Roi | None) -> None:
+        """On the next frame follow someone other than the person in ``avoid`` (the person the
+        rig followed, as this view sees it; None: anyone): the person detector runs on the
+        whole image and the most confident, larger detection that is not that person is taken
+        (the detection nearest ``avoid``'s centre, within ``SAME_PERSON_FRAC`` of its size, is
+        that person). With nobody else detected (or no detector) the view keeps its region.
+        Thread-safe as :meth:`redirect`, which it replaces (and is replaced by)."""
+        with self._redirect_lock:
+            self._redirect = ("elsewhere", avoid)
+
+    def restart(self) -> None:
+        """Forget the followed person: the next frame picks one as at start (the most
+        confident, larger detection). The counters are kept. Thread-safe as :meth:`redirect`."""
+        with self._redirect_lock:
+            self._redirect = ("restart", None)
+
+    def _other(self, dets: list[Detection], avoid: Roi | None) -> Detection | None:
+        """The detection to follow instead of the person in ``avoid``: the most confident,
+        larger of the others (the start rule), None when there is none."""
+        if avoid is not None and dets:
+            ref = max(avoid.size, 1.0)
+            dist = [float(np.hypot(*(d.roi.center - avoid.center))) / ref for d in dets]
+            nearest = int(np.argmin(dist))
+            dets = [d for i, d in enumerate(dets)
+                    if not (dist[i] <= DUPLICATE_FRAC or (i == nearest and dist[i] <= SAME_PERSON_FRAC))]
+        if not dets:
+            return None
+        return max(dets, key=lambda d: d.score * d.roi.size)
 
     # ------------------------------------------------------------------ steps
     def _pick(self, dets: list[Detection], img_wh) -> Detection | None:
@@ -192,11 +237,24 @@ class PersonKeypointDetector:
         res = None
         with self._redirect_lock:
             given, self._redirect = self._redirect, None
-        if given is not None:
-            self.roi = given
+        kind, given_roi = given if given is not None else (None, None)
+        if kind == "redirect":
+            self.roi = given_roi
             self.last_center, self.last_size = self.roi.center, self.roi.size
             self.missed = 0  # a loss now looks for a person near the region given
             self.redirects += 1
+        elif kind == "restart":
+            self.roi, self.last_center, self.last_size, self.missed = None, None, None, 0
+        elif kind == "elsewhere" and self.detector is not None:
+            t = time.perf_counter()
+            det = self._other(self.detector.detect(img), given_roi)
+            timings["detect"] += (time.perf_counter() - t) * 1e3
+            self.detections += 1
+            if det is not None:  # (else: nobody else here, the view keeps its person)
+                self.roi = _upright(det.roi, self.cfg.max_tilt_deg)
+                self.last_center, self.last_size = self.roi.center, self.roi.size
+                self.missed = 0  # a loss now looks for a person near the new one
+                self.elsewhere += 1
         roi = self.roi
         for _attempt in range(2):
             from_detection = roi is None

@@ -102,3 +102,19 @@ def test_the_chosen_person_gives_each_view_its_region():
     roi = region_in_view(cams[3], body_from_points(ch.points), cams[3].size_wh)  # as the pipeline asks
     hip = cams[3].project(A[HALPE_INDEX["hip"]][None])[0]
     assert np.hypot(*(roi.center - hip)) < 0.2 * roi.size  # on A, where view 4 followed B
+
+
+def test_a_switch_away_from_the_followed_person_takes_someone_else_or_nobody():
+    """``avoid`` (the operator's "next"): the person followed is never chosen, whoever more
+    views agree on; with nobody else seen by two views that agree, nobody."""
+    cams = rig()
+    hip_a, hip_b = A[HALPE_INDEX["hip"]], B[HALPE_INDEX["hip"]]
+    uv, conf = views_of(cams, [A, A, A, B, B])
+    ch = choose_views(cams, uv, conf, aim=aim_point(cams), avoid=hip_a + 0.05)
+    assert ch.views == (3, 4) and np.linalg.norm(ch.centre - hip_b) < 0.02
+    # farther from A's last place than avoid_radius_m: A again (it may be someone else)
+    assert choose_views(cams, uv, conf, aim=aim_point(cams), avoid=hip_a + 0.5).views == (0, 1, 2)
+    uv, conf = views_of(cams, [A, A, A, B, None])  # B in one view only
+    assert choose_views(cams, uv, conf, aim=aim_point(cams), avoid=hip_a) is None
+    uv, conf = views_of(cams, [A, A, A, A, A])
+    assert choose_views(cams, uv, conf, aim=aim_point(cams), avoid=hip_a) is None

@@ -268,6 +268,52 @@ def test_a_region_that_would_jump_away_is_dropped_for_a_detection(tmp_path):
     assert det.detector.calls == 2
 
 
+def test_look_elsewhere_takes_another_detected_person_and_keeps_its_own_when_there_is_none(tmp_path):
+    """The operator's "next" in one view (``look_elsewhere``): the next frame runs the detector
+    and follows a detection that is not the person in the region given (the one nearest it),
+    also one as near as B (0.94 regions from A); a second box on A (2 px off) is A too; with
+    nobody else detected the view keeps its own person."""
+    dup = Roi(A.cx + 2.0, A.cy, A.size, A.rotation)
+    det = _detector(tmp_path, [A, dup, B], with_mask=False)
+    assert det.process(Frame("c", _lit(A, B), 0, 0)) is not None
+    assert np.hypot(*(det.region.center - A.center)) < 1.0  # the start rule took A (the first of a tie)
+    calls = det.detector.calls
+    det.look_elsewhere(A)
+    kp = det.process(Frame("c", _lit(A, B), 1, 1))
+    assert det.detector.calls == calls + 1 and det.elsewhere == 1
+    assert kp.uv_px[HALPE_INDEX["nose"]] == pytest.approx(_crop_to_image(B, *LM[0, :2]), abs=1e-6)
+    assert det.process(Frame("c", _lit(A, B), 2, 2)) is not None  # and it stays on B
+    assert np.hypot(*(det.region.center - B.center)) < 1.0
+    # nobody but the person followed: the view keeps it (no loss, no lost frame)
+    own = det.region
+    det.look_elsewhere(own)
+    kp = det.process(Frame("c", _lit(B), 3, 3))
+    assert kp is not None and det.elsewhere == 1 and det.losses == 0
+    assert kp.uv_px[HALPE_INDEX["nose"]] == pytest.approx(_crop_to_image(own, *LM[0, :2]), abs=1e-6)
+    # no region given (the person followed is not in this view): any detection, by the start rule
+    det.look_elsewhere(None)
+    det.process(Frame("c", _lit(A, B), 4, 4))
+    assert np.hypot(*(det.region.center - A.center)) < 1.0 and det.elsewhere == 2
+
+
+def test_restart_forgets_the_followed_person_for_the_start_rule(tmp_path):
+    """``restart`` (the operator's "reacquire"): the view that follows C picks again as at
+    start (the most confident, larger detection: A here, as on its first frame), where it would
+    otherwise keep C; its counters are kept."""
+    big = Roi(A.cx, A.cy, 80.0, A.rotation)  # A, larger: the start rule's choice
+    det = _detector(tmp_path, [big, C], with_mask=False)
+    det.process(Frame("c", _lit(big, C), 0, 0))
+    det.look_elsewhere(det.region)
+    det.process(Frame("c", _lit(big, C), 1, 1))
+    assert np.hypot(*(det.region.center - C.center)) < 1.0
+    det.process(Frame("c", _lit(big, C), 2, 2))
+    assert np.hypot(*(det.region.center - C.center)) < 1.0  # tracked: it keeps C
+    det.restart()
+    det.process(Frame("c", _lit(big, C), 3, 3))
+    assert np.hypot(*(det.region.center - big.center)) < 1.0
+    assert det.frames == 4 and det.elsewhere == 1
+
+
 def test_body_region_centre_up_and_reach_by_hand():
     """roi_from_body's rule: centre = mid-hips + 0.1 (mid-shoulders - mid-hips), up = hips →
     shoulders, radius = max(2.1 torso, farthest confident keypoint), side = 2.3 radius; one
