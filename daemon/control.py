@@ -47,6 +47,9 @@ SOCKET_NAME = "control.sock"
 LOCK_NAME = "control.lock"
 # how long a reply waits for the main loop to apply an e-stop or a clear (the client waits 2 s)
 SETTLE_S = 1.5
+# {"cmd": "person", "action": ...}: what the pipeline's person check can be asked
+# (Pipeline.request_person)
+PERSON_ACTIONS = ("next", "reacquire")
 
 
 def runtime_dir() -> Path:

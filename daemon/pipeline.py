@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from mocapd.daemon.config import CameraConfig, Config
+from mocapd.daemon.control import PERSON_ACTIONS
 from mocapd.daemon.errors import DeviceError, MocapError
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
@@ -66,6 +67,9 @@ HOLD_JUMP_NS = 1_000_000_000
 REANCHOR_NS = 500_000_000
 REANCHOR_FRAMES = 3
 _CLOCK_JUMPED = object()  # in _CameraWorker._order's list: the camera's next frames are of a new epoch
+# "next": how long (the sets' own time) the views look for someone else before the rig keeps
+# the person it followed
+PERSON_SWITCH_S = 2.0
 
 
 # ------------------------------------------------------------------ components
@@ -208,6 +212,7 @@ class _FitIn:
     trace: Trace
     seq: int
     calib: dict = field(default_factory=dict)  # camera -> the calibration of its frame in this set
+    person: int = 0  # Pipeline._person_epoch of its set
 
 
 @dataclass(frozen=True, slots=True)
@@ -256,6 +261,11 @@ def sanitize_keypoints(kp: Keypoints2p5D | None, min_conf: float = 0.0) -> Keypo
 
 
 _errors: dict[str, int] = {}
+
+
+def _where(centre) -> str:
+    """A position in the capture volume for the log and the operator: "(x, y, z) m"."""
+    return "(" + ", ".join(f"{round(float(x), 2) + 0.0:.2f}" for x in centre) + ") m"  # (no "-0.00")
 
 
 def _stage_error(where: str, e: BaseException) -> None:
@@ -835,8 +845,26 @@ class Pipeline:
         # several people in view (_check_person): the person the rig follows, (t_ns, centre (3,),
         # (26, 3) body for the views' regions), and per camera the sets it followed someone else
         self._rig_person: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._rig_views: tuple[str, ...] = ()  # the views that saw it in the last set
         self._rig_aim: np.ndarray | None = None
         self._other_person: dict[str, int] = {}
+        # the operator's requests (request_person, from the control thread): the one waiting for
+        # the next set, (id, action), under the lock; taken by the perception coordinator
+        self._person_lock = threading.Lock()
+        self._person_request: tuple[int, str] | None = None
+        self._person_ids = 0
+        # the coordinator's own: a "next" in progress {"id", "avoid" (3,), "deadline_ns"}; a
+        # "reacquire" waiting for its set {"id", "was" (3,) | None}; the last request's outcome
+        self._person_switch: dict | None = None
+        self._person_reacquire: dict | None = None
+        self._person_last: dict | None = None
+        self._person_switches = 0
+        self._person_set_ns: int | None = None  # the time of the last set checked
+        # bumped when the rig follows another person by request: the fusion's and the fit's
+        # tracking restart on it (a new body, not a jump of the old one)
+        self._person_epoch = 0
+        self._fusion_person = 0
+        self._fit_person = 0
         # the rig as calibrated, never changed by the frames: a frame of another size gets a
         # model adapted from it (_calibration_at), so one odd frame costs no camera its calibration
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
@@ -1243,7 +1271,7 @@ class Pipeline:
                         views = self._check_person(views)
                     except Exception as e:  # a stage fault never ends the daemon: the set goes on as it is
                         _stage_error("person check", e)
-                    self._fusion_box.put((seq, views))
+                    self._fusion_box.put((seq, views, self._person_epoch))
         except Closed:
             pass
         finally:
@@ -1265,8 +1293,9 @@ class Pipeline:
         middle of the capture volume. While only one view sees the followed person, that view is
         kept. A view on another person (or on nobody) gets the region of the followed person's
         projection (``redirect``) and is left out of this set (``other_person`` in the stats).
-        Decided in the perception coordinator, before the next set's frames go out, so a
-        lossless replay decides alike every run."""
+        The operator's requests (:meth:`request_person`) are taken here, at the next set: see
+        :meth:`_person_take`. Decided in the perception coordinator, before the next set's
+        frames go out, so a lossless replay decides alike every run."""
         assoc = self.comp.association
         if assoc is None or not self.multiview:
             return views
@@ -1286,14 +1315,29 @@ class Pipeline:
             if kp is not None:
                 uv[i], conf[i] = kp.uv_px, np.where(kp.conf >= self.cfg.fitting.min_conf, kp.conf, 0.0)
         fc = self.cfg.filter
+        self._person_set_ns = ts
         target = self._rig_person
         if target is not None and not 0 <= ts - target[0] <= fc.lost_after_s * 1e9:
             target = None  # not seen for lost_after_s (or another clock): choose afresh
         if self._rig_aim is None:
             self._rig_aim = assoc.aim_point(list(self.calibration.values()))
+        reacquire = self._person_take(target, ts)  # True: the views start afresh after this set
+        sw = self._person_switch  # a "next" in progress
         radius = 0.3 if target is None else max(0.3, fc.max_speed_mps * (ts - target[0]) * 1e-9)
-        choice = assoc.choose_views([cams[n] for n in names], uv, conf, prefer=None if target is None else target[1],
-                                    prefer_radius_m=radius, aim=self._rig_aim, switch=target is None)
+        cam_list = [cams[n] for n in names]
+        choice = None
+        if sw is not None:  # someone other than the person followed so far, seen by two views that agree
+            if target is not None:
+                sw["avoid"] = target[1]
+            choice = assoc.choose_views(cam_list, uv, conf, aim=self._rig_aim, avoid=sw["avoid"],
+                                        avoid_radius_m=radius)
+            if choice is not None:
+                self._person_switched(sw, choice, names, ts)
+                sw = None
+        if choice is None:
+            choice = assoc.choose_views(cam_list, uv, conf, prefer=None if target is None else target[1],
+                                        prefer_radius_m=radius, aim=self._rig_aim, switch=target is None)
+        keep: set[str] | None = None
         if choice is not None:
             keep = {names[i] for i in choice.views}
             body = assoc.body_from_points(choice.points)
@@ -1311,23 +1355,177 @@ class Pipeline:
                     keep.add(names[i])
             if keep:
                 self._rig_person = (ts, target[1], body)
-        else:
-            return views  # nobody seen by two agreeing views, nobody followed: each view its own
-        out = dict(views)
-        for n in names:
-            if n in keep:
-                continue
-            v = views[n]
-            if v.kp is not None:
-                self._other_person[n] = self._other_person.get(n, 0) + 1
-                out[n] = _View(v.frame, None, v.trace)
-            redirect = getattr(self.workers[n].detector, "redirect", None) if n in self.workers else None
-            if redirect is None:
-                continue
-            roi = assoc.region_in_view(cams[n], body, v.frame.size_wh)
-            if roi is not None:
-                redirect(roi)
+        if keep:
+            self._rig_views = tuple(n for n in names if n in keep)
+        if self._person_reacquire is not None and not reacquire:
+            self._person_reacquired(choice, names, ts)
+        if sw is not None and ts > sw["deadline_ns"]:
+            self._person_kept(sw)
+            sw = None
+        out = views
+        if keep is not None:  # (None: nobody seen by two agreeing views, nobody followed: each view its own)
+            out = dict(views)
+            for n in names:
+                v = views[n]
+                det = self.workers[n].detector if n in self.workers else None
+                if n in keep:
+                    if sw is not None:  # on the person followed so far: look again for someone else
+                        self._look_elsewhere(det, assoc, cams[n], body, v)
+                    continue
+                if v.kp is not None:
+                    self._other_person[n] = self._other_person.get(n, 0) + 1
+                    out[n] = _View(v.frame, None, v.trace)
+                if sw is not None:  # a "next" in progress: a view on someone else is left to them
+                    if v.kp is None:
+                        self._look_elsewhere(det, assoc, cams[n], body, v)
+                    continue
+                redirect = getattr(det, "redirect", None)
+                if redirect is None:
+                    continue
+                roi = assoc.region_in_view(cams[n], body, v.frame.size_wh)
+                if roi is not None:
+                    redirect(roi)
+        if reacquire:  # every view picks its person by the start rule on its next frame, the rig too
+            for n in names:
+                restart = getattr(self.workers[n].detector, "restart", None) if n in self.workers else None
+                if restart is not None:
+                    restart()
+            self._rig_person, self._rig_views = None, ()
         return out
+
+    @staticmethod
+    def _look_elsewhere(det, assoc, cam, body, v: _View) -> None:
+        """Ask a view's detector to follow someone other than ``body`` (its region in the view;
+        None where it is not in view: anyone) from its next frame."""
+        look = getattr(det, "look_elsewhere", None)
+        if look is not None:
+            look(assoc.region_in_view(cam, body, v.frame.size_wh))
+
+    # -- several people: the operator's requests ------------------------------
+    def person_check_off(self) -> str | None:
+        """Why this pipeline has no person check to switch (None: it has one)."""
+        if not self.multiview:
+            return ("the person check needs a calibrated rig of two or more cameras "
+                    f"({len(self.calibration)} calibrated): each view follows its own person")
+        if self.comp.association is None:
+            return "the person check is not available (no association component)"
+        return None
+
+    def request_person(self, action: str) -> dict:
+        """Ask the person check (several people in view) to follow someone else (``"next"``)
+        or to choose again by the start rule (``"reacquire"``). Thread-safe (the control
+        socket's thread): the request is taken by the perception coordinator at the next frame
+        set; a request not yet taken is replaced by a later one. Returns ``{"id", "action"}``;
+        the outcome is ``stats()["person"]["last"]`` once its ``id`` is there.
+
+        Raises MocapError for an unknown action, or when this pipeline has no person check
+        (one view, no calibrated rig: :meth:`person_check_off`)."""
+        if action not in PERSON_ACTIONS:
+            raise MocapError(f"person: unknown action {action!r} (one of: {', '.join(PERSON_ACTIONS)})")
+        why = self.person_check_off()
+        if why is not None:
+            raise MocapError(f"person {action}: {why}")
+        with self._person_lock:
+            self._person_ids += 1
+            self._person_request = (self._person_ids, action)
+            return {"id": self._person_ids, "action": action}
+
+    def _person_take(self, target, ts: int) -> bool:
+        """Take the operator's request waiting for this set (the coordinator, in
+        :meth:`_check_person`). ``"next"``: from this set on, for up to ``PERSON_SWITCH_S`` of
+        the sets' time, the views on the person followed (``target``) run their person detector
+        for someone else (``look_elsewhere``) and the rig takes the first other person two views
+        agree on (the most views, ties nearest the middle); until then it keeps its person, and
+        after it keeps it for good (``kept``). With nobody followed there is nothing to switch
+        from. ``"reacquire"``: True (the views start afresh after this set; the rig chooses by
+        the start rule on the next one). An earlier request still in progress is dropped."""
+        with self._person_lock:
+            req, self._person_request = self._person_request, None
+        if req is None:
+            return False
+        rid, action = req
+        for old in (self._person_switch, self._person_reacquire):
+            if old is not None:
+                log.info("person: request %d dropped for request %d (%s)", old["id"], rid, action)
+        self._person_switch = self._person_reacquire = None
+        deadline = ts + int(PERSON_SWITCH_S * 1e9)
+        was = None if target is None else np.asarray(target[1], np.float64)
+        if action == "reacquire":
+            self._person_reacquire = {"id": rid, "was": was, "ts": ts, "deadline_ns": deadline}
+            log.info("person reacquire (request %d): every view picks its person afresh", rid)
+            return True
+        if was is None:
+            self._person_outcome(rid, action, "nobody", "nobody is followed: nothing to switch from (the rig "
+                                 "takes the person most views agree on as soon as two views agree)")
+            return False
+        self._person_switch = {"id": rid, "avoid": was, "deadline_ns": deadline}
+        log.info("person next (request %d): looking for someone other than the person at %s",
+                 rid, _where(was))
+        return False
+
+    def _person_switched(self, sw: dict, choice, names: list[str], ts: int) -> None:
+        self._person_switch = None
+        self._person_switches += 1
+        self._person_epoch += 1  # fusion and fit restart on the new body
+        seen = ", ".join(names[i] for i in choice.views)
+        self._person_outcome(sw["id"], "next", "switched", f"now following the person at {_where(choice.centre)} "
+                             f"(seen by {seen}), not the one at {_where(sw['avoid'])}", choice.centre)
+
+    def _person_kept(self, sw: dict) -> None:
+        self._person_switch = None
+        rp = self._rig_person
+        self._person_outcome(sw["id"], "next", "kept",
+                             f"no other person seen by two views that agree within {PERSON_SWITCH_S:g} s: "
+                             f"still following the person at {_where(rp[1] if rp is not None else sw['avoid'])}",
+                             None if rp is None else rp[1], level=logging.WARNING)
+
+    def _person_reacquired(self, choice, names: list[str], ts: int) -> None:
+        """The sets after a reacquire: the start rule's choice (or, after PERSON_SWITCH_S, nobody)."""
+        rea = self._person_reacquire
+        if choice is None:
+            if ts > rea["deadline_ns"]:
+                self._person_reacquire = None
+                self._person_outcome(rea["id"], "reacquire", "nobody",
+                                     f"no two views agree on anyone within {PERSON_SWITCH_S:g} s: nobody "
+                                     "followed (the rig takes the first person two views agree on)")
+            return
+        self._person_reacquire = None
+        was, c = rea["was"], np.asarray(choice.centre, np.float64)
+        fc = self.cfg.filter
+        same = was is not None and np.linalg.norm(c - was) <= max(0.3, fc.max_speed_mps * (ts - rea["ts"]) * 1e-9)
+        if not same and was is not None:
+            self._person_epoch += 1  # another person than before: fusion and fit restart
+        seen = ", ".join(names[i] for i in choice.views)
+        which = "the same person as before" if same else "another person than before" if was is not None else "a person"
+        self._person_outcome(rea["id"], "reacquire", "reacquired", f"now following the person at {_where(c)} "
+                             f"(seen by {seen}): {which}", c)
+
+    def _person_outcome(self, rid: int, action: str, result: str, message: str, centre=None,
+                        level: int = logging.INFO) -> None:
+        log.log(level, "person %s (request %d): %s", action, rid, message)
+        self._person_last = {"id": rid, "action": action, "result": result, "message": message,
+                             "followed": None if centre is None else [round(float(x), 3) for x in centre]}
+
+    def _person_stats(self) -> dict:
+        rp, ts = self._rig_person, self._person_set_ns
+        seen = rp is not None and ts is not None and 0 <= ts - rp[0] <= self.cfg.filter.lost_after_s * 1e9
+        with self._person_lock:
+            waiting = self._person_request
+        pending = (waiting[1] if waiting is not None else "next" if self._person_switch is not None
+                   else "reacquire" if self._person_reacquire is not None else None)
+        off = self.person_check_off()
+        return {
+            "check": off is None,
+            "off": off,  # why there is no person check (one view, no association)
+            # the followed person's centre (world metres: mid-hips), None: nobody (or not seen
+            # for filter.lost_after_s), and the views that saw it in the last set
+            "followed": [round(float(x), 3) for x in rp[1]] if seen else None,
+            "views": list(self._rig_views) if seen else [],
+            "pending": pending,  # a request not decided yet
+            "requests": self._person_ids,
+            "switches": self._person_switches,  # "next" requests that switched
+            "last": dict(self._person_last) if self._person_last is not None else None,
+        }
 
     # -- fusion ---------------------------------------------------------------
     def _fusion(self) -> None:
@@ -1340,18 +1538,18 @@ class Pipeline:
                     continue
                 if self._abort.is_set():
                     continue
-                seq, views = item
+                seq, views, person = item
                 try:
-                    self._fuse_and_send(views, seq)
+                    self._fuse_and_send(views, seq, person)
                 except Closed:
                     raise
                 except Exception as e:  # a stage fault never ends the daemon: the set goes on
                     _stage_error("fusion", e)  # without 3D keypoints (the fit holds or loses it)
-                    self._send_without_3d(views, seq)
+                    self._send_without_3d(views, seq, person)
         finally:
             self._fit_box.close()
 
-    def _send_without_3d(self, views: dict[str, _View | None], seq: int) -> None:
+    def _send_without_3d(self, views: dict[str, _View | None], seq: int, person: int = 0) -> None:
         """The fit stage's item for a set whose fusion failed: no 3D keypoints, so every set
         still gets its result (a lossless replay its row) and the tracking state its frame."""
         present = [v for v in views.values() if v is not None]
@@ -1360,11 +1558,12 @@ class Pipeline:
         first = min(present, key=lambda v: v.trace.start_ns)
         kps = {n: (views[n].kp if views.get(n) is not None else None) for n in self.workers}
         try:
-            self._fit_box.put(_FitIn(min(v.frame.timestamp_ns for v in present), None, kps, first.trace, seq))
+            self._fit_box.put(_FitIn(min(v.frame.timestamp_ns for v in present), None, kps, first.trace, seq,
+                                     person=person))
         except Closed:
             pass
 
-    def _fuse_and_send(self, views: dict[str, _View | None], seq: int) -> None:
+    def _fuse_and_send(self, views: dict[str, _View | None], seq: int, person: int = 0) -> None:
         present = {k: v for k, v in views.items() if v is not None}
         if not present:
             return
@@ -1377,6 +1576,12 @@ class Pipeline:
         if trace.epoch > self._fusion_epoch:  # a camera's clock jumped: nothing here holds its old time
             self._fusion_epoch = trace.epoch
             self._lose_track(self._kp_tracking)  # the keypoint filter restarts
+            if self._jump_gate is not None:
+                self._jump_gate.reset()
+            self._swap_prior = None
+        if person > self._fusion_person:  # the rig follows another person (request_person): a new body
+            self._fusion_person = person
+            self._lose_track(self._kp_tracking)
             if self._jump_gate is not None:
                 self._jump_gate.reset()
             self._swap_prior = None
@@ -1431,7 +1636,7 @@ class Pipeline:
         self.metrics.stage("fusion", dt)
         if kp3d is not None and self._recorder is not None:
             self._recorder.put("write_keypoints3d", kp3d)
-        item = _FitIn(ts, kp3d, {n: kps.get(n) for n in self.workers}, trace, seq, calib)
+        item = _FitIn(ts, kp3d, {n: kps.get(n) for n in self.workers}, trace, seq, calib, person)
         try:
             self._fit_box.put(item)
         except Closed:
@@ -1555,6 +1760,9 @@ class Pipeline:
             kp3d = item.kp3d
             if item.trace.epoch > self._fit_epoch:  # a camera's clock jumped: fitter and filter restart
                 self._fit_epoch = item.trace.epoch
+                self._lose_track(self.tracking)
+            if item.person > self._fit_person:  # another person followed: a loss, then a reacquisition
+                self._fit_person = item.person
                 self._lose_track(self.tracking)
             if kp3d is not None and _n_good(kp3d.conf, thr) >= min_kp:
                 if self.tracking.lost_at(item.timestamp_ns):
@@ -1794,6 +2002,8 @@ class Pipeline:
             "swaps": dict(self._swaps),
             # frame sets each camera followed another person than the rig's, left out of the fusion
             "other_person": dict(self._other_person),
+            # several people in view: whom the rig follows, the operator's requests (request_person)
+            "person": self._person_stats(),
             # 3D keypoints held out of their frame by the jump gate (filter.max_jump_m)
             "jumps": self._jumps,
             # frame sets fused, by number of views in them (of len(cameras))

@@ -1,0 +1,219 @@
+"""The operator's switch between the people in view (``Pipeline.request_person``, the control
+socket's ``{"cmd": "person"}``, ``mocapd person``): on a synthetic rig of four calibrated views
+and two people, through the pipeline with the real association check and triangulation; the
+real footage is in test_multiperson_real.py."""
+
+from __future__ import annotations
+
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from daemon_fakes import FakeFitter, FakeRig, FakeSink, config, make_components  # noqa: E402
+
+from mocapd.calibration import association  # noqa: E402
+from mocapd.calibration.camera import CameraModel  # noqa: E402
+from mocapd.calibration.triangulate import triangulate  # noqa: E402
+from mocapd.daemon import pipeline as pipeline_mod  # noqa: E402
+from mocapd.daemon.errors import MocapError  # noqa: E402
+from mocapd.daemon.pipeline import Pipeline  # noqa: E402
+from mocapd.fitting.types import HALPE_INDEX, Keypoints2p5D  # noqa: E402
+
+SIZE = (640, 480)
+NAMES = ["cam0", "cam1", "cam2", "cam3"]
+HIP = HALPE_INDEX["hip"]
+
+
+def rig() -> dict[str, CameraModel]:
+    """Four cameras on a 4 m ring looking at the middle (0, 1, 0)."""
+    cams = {}
+    for i, a in enumerate(np.linspace(0, 2 * np.pi, 4, endpoint=False) + 0.3):
+        K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+        c = CameraModel(NAMES[i], K, np.zeros(5), SIZE)
+        cams[NAMES[i]] = c.look_at([4.0 * np.cos(a), 1.5, 4.0 * np.sin(a)], [0, 1.0, 0])
+    return cams
+
+
+def body(at, seed) -> np.ndarray:
+    """26 body-like points of a standing person (y up, ~1.7 m) with its pelvis at ``at``."""
+    rng = np.random.default_rng(seed)
+    p = np.zeros((26, 3))
+    p[:, 1] = rng.uniform(-0.9, 0.8, 26)
+    p[:, 0] = rng.uniform(-0.3, 0.3, 26)
+    p[:, 2] = rng.uniform(-0.15, 0.15, 26)
+    for n in ("shoulder", "elbow", "wrist", "hip", "knee", "ankle"):
+        p[HALPE_INDEX["r_" + n]] = p[HALPE_INDEX["l_" + n]] * [-1, 1, 1]
+    p[HALPE_INDEX["l_hip"]], p[HALPE_INDEX["r_hip"]] = [0.12, 0, 0], [-0.12, 0, 0]
+    p[HALPE_INDEX["l_shoulder"]], p[HALPE_INDEX["r_shoulder"]] = [0.2, 0.5, 0], [-0.2, 0.5, 0]
+    p[HIP] = 0.0
+    return p + np.asarray(at, np.float64)
+
+
+A = body([0.0, 1.0, 0.0], 0)  # in the middle of the rig
+B = body([1.3, 1.0, 0.4], 1)  # beside
+
+
+class World:
+    """The people in view and, per camera, whom its detector takes at start (None: nobody);
+    ``requests`` {frame seq: action} are made (``pipe.request_person``) while cam0 perceives
+    that frame, so the pipeline takes each at that frame's set."""
+
+    def __init__(self, people, start, requests=None):
+        self.people, self.start, self.requests = people, start, dict(requests or {})
+        self.cams = rig()
+        self.pipe: Pipeline | None = None
+        self.asks: list[tuple[str, int, str]] = []  # (camera, frame seq, what the coordinator asked)
+        self.replies: dict[int, dict] = {}
+        self.lock = threading.Lock()
+
+    def make_detector(self, cfg=None, with_mask=False):
+        return WorldDetector(self)
+
+
+class WorldDetector:
+    """Follows one person of the world through its camera, with the tracking contract of
+    ``PersonKeypointDetector``: the start person until told otherwise; ``redirect(region)``: the
+    person whose region is nearest; ``look_elsewhere(region)``: the first person in view other
+    than the one nearest the region (kept when there is none); ``restart()``: the start person."""
+
+    def __init__(self, world: World):
+        self.world, self.who, self.started = world, None, False
+        self._given = None
+
+    def redirect(self, roi):
+        self._given = ("redirect", roi)
+
+    def look_elsewhere(self, roi):
+        self._given = ("elsewhere", roi)
+
+    def restart(self):
+        self._given = ("restart", None)
+
+    def reset(self):
+        pass
+
+    def _regions(self, cam):
+        return {i: association.region_in_view(cam, p, SIZE) for i, p in enumerate(self.world.people)}
+
+    def process(self, frame):
+        w, cam = self.world, self.world.cams[frame.camera]
+        if frame.camera == "cam0" and frame.seq in w.requests:
+            w.replies[frame.seq] = w.pipe.request_person(w.requests[frame.seq])
+        given, self._given = self._given, None
+        if not self.started or (given and given[0] == "restart"):
+            self.who, self.started = w.start[frame.camera], True
+        if given is not None:
+            with w.lock:
+                w.asks.append((frame.camera, frame.seq, given[0]))
+            regions = {i: r for i, r in self._regions(cam).items() if r is not None}
+            near = None
+            if given[1] is not None and regions:
+                near = min(regions, key=lambda i: np.hypot(*(regions[i].center - given[1].center)))
+            if given[0] == "redirect":
+                self.who = near
+            elif given[0] == "elsewhere":
+                others = [i for i in regions if i != near]
+                if others:
+                    self.who = others[0]
+        if self.who is None:
+            return None
+        uv = cam.project(w.people[self.who])
+        return Keypoints2p5D(frame.camera, frame.timestamp_ns, uv, np.zeros(26), np.full(26, 0.9), seq=frame.seq)
+
+
+def run(world: World, n_frames: int, **cfg_sections):
+    """``world`` replayed losslessly (50 fps) through the pipeline: (results, stats)."""
+    frig = FakeRig(fps=50, n_frames=n_frames, file_time=True, size_fn=lambda cam, seq: SIZE)
+    comp = make_components(frig, [FakeSink(queue_len=1000)], FakeFitter(), world.cams)
+    comp.make_detector, comp.triangulate, comp.association = world.make_detector, triangulate, association
+    results = []
+    pipe = Pipeline(config(4, calibrated=True, **cfg_sections), comp, lossless=True, on_result=results.append)
+    world.pipe = pipe
+    pipe.start()
+    try:
+        assert pipe.wait_done(30)
+    finally:
+        pipe.stop(2)
+    assert len(results) == n_frames
+    return results, pipe.stats()
+
+
+def pelvis(r) -> np.ndarray:
+    return r.kp3d.xyz_m[HIP] if r.kp3d is not None else np.full(3, np.nan)
+
+
+def near(r, person, tol=0.05) -> bool:
+    return bool(np.linalg.norm(pelvis(r) - person[HIP]) < tol)
+
+
+def test_next_follows_the_other_person_and_reacquire_returns_to_the_start_rule():
+    """Views 0 and 1 start on B, 2 and 3 on A: a tie, to A (the middle). "next" at set 10: the
+    views on A look for someone else, find B, and from set 11 the rig follows B in all four
+    views, the fit restarting on the new body ("reacquired", no jump gate on the 1.4 m).
+    "reacquire" at set 25: every view picks by the start rule again, so the rig is on A from
+    set 26 (views 0 and 1 left out once, then pointed at A)."""
+    world = World([A, B], {"cam0": 1, "cam1": 1, "cam2": 0, "cam3": 0}, {10: "next", 25: "reacquire"})
+    res, st = run(world, 40)
+    assert all(near(r, A) for r in res[1:11]), [pelvis(r) for r in res[:11]]
+    assert all(near(r, B) for r in res[11:26]), [pelvis(r) for r in res[10:26]]
+    assert all(near(r, A) for r in res[26:])
+    assert res[11].tracking == "reacquired" and res[26].tracking == "reacquired"
+    assert all(r.tracking == "tracking" for r in res[12:26] + res[27:])
+    # one person in every view, the new one as the old, apart from the set where they pick afresh
+    assert all(all(r.keypoints[n] is not None for n in NAMES) for r in res[11:26] + res[27:])
+    assert {n for n in NAMES if res[26].keypoints[n] is None} == {"cam0", "cam1"}
+    assert world.replies == {10: {"id": 1, "action": "next"}, 25: {"id": 2, "action": "reacquire"}}
+    asked = {(c, s, what) for c, s, what in world.asks if s in (11, 26)}
+    assert asked == {(c, 11, "elsewhere") for c in NAMES} | {(c, 26, "restart") for c in NAMES}
+    p = st["person"]
+    assert p["check"] and p["switches"] == 1 and p["requests"] == 2 and p["pending"] is None
+    assert p["followed"] == pytest.approx(A[HIP], abs=0.05) and p["views"] == NAMES
+    assert p["last"]["id"] == 2 and p["last"]["result"] == "reacquired"
+    assert "another person than before" in p["last"]["message"]
+    assert st["other_person"] == {"cam0": 2, "cam1": 2}  # set 0 and set 26
+    assert st["jumps"] == 0
+
+
+def test_next_with_nobody_else_in_view_keeps_the_person_and_says_so(monkeypatch, caplog):
+    """One person: "next" makes the views look for someone else on each set for PERSON_SWITCH_S
+    (0.2 s here: 10 sets), none is found, the rig keeps its person (every view, every set, no
+    restart of the fit) and says so; before the request the check asked nothing of any view."""
+    monkeypatch.setattr(pipeline_mod, "PERSON_SWITCH_S", 0.2)
+    world = World([A], dict.fromkeys(NAMES, 0), {5: "next"})
+    with caplog.at_level("INFO", logger="mocapd.daemon.pipeline"):
+        res, st = run(world, 30)
+    assert all(near(r, A) for r in res) and all(r.tracking == "tracking" for r in res)
+    assert all(all(r.keypoints[n] is not None for n in NAMES) for r in res)
+    seqs = sorted({s for _, s, _ in world.asks})
+    assert seqs == list(range(6, 17)) and {what for *_, what in world.asks} == {"elsewhere"}
+    p = st["person"]
+    assert p["last"]["result"] == "kept" and p["switches"] == 0 and p["pending"] is None
+    assert "no other person seen by two views that agree within 0.2 s" in p["last"]["message"]
+    assert any("still following the person at (0.00, 1.00, 0.00) m" in r.getMessage() for r in caplog.records)
+    assert st["other_person"] == {}
+
+
+def test_next_with_nobody_followed_says_there_is_nothing_to_switch_from():
+    world = World([A], dict.fromkeys(NAMES), {3: "next"})
+    _, st = run(world, 8)
+    assert st["person"]["followed"] is None and st["person"]["last"]["result"] == "nobody"
+    assert "nobody is followed" in st["person"]["last"]["message"] and world.asks == []
+
+
+def test_a_request_the_pipeline_cannot_take_is_refused_naming_why():
+    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), rig())
+    comp.association = association
+    pipe = Pipeline(config(4, calibrated=True), comp)
+    with pytest.raises(MocapError, match=r"unknown action 'sideways' \(one of: next, reacquire\)"):
+        pipe.request_person("sideways")
+    assert pipe.request_person("next") == {"id": 1, "action": "next"}
+    comp = make_components(FakeRig(), [FakeSink()], FakeFitter())
+    comp.association = association
+    one = Pipeline(config(1), comp)
+    with pytest.raises(MocapError, match="person next: the person check needs a calibrated rig of two or more"):
+        one.request_person("next")
+    assert one.stats()["person"]["check"] is False and "calibrated rig" in one.stats()["person"]["off"]
