@@ -1,4 +1,4 @@
-"""Local control of a running daemon: e-stop over a Unix socket and SIGUSR1.
+"""Local control of a running daemon: e-stop (and the person followed) over a Unix socket, and SIGUSR1.
 
 The daemon (``mocapd.daemon.service``) calls :func:`start_control` with its
 :class:`~mocapd.daemon.sinks.SinkFanout` once the sinks exist, and
@@ -6,7 +6,10 @@ The daemon (``mocapd.daemon.service``) calls :func:`start_control` with its
 
 - ``kill -USR1 <pid>`` latches the e-stop (the handler only sets a flag);
 - ``mocapd estop`` / ``mocapd estop --clear`` / ``mocapd estop --status``
-  talk to the socket ``<runtime dir>/control.sock``.
+  talk to the socket ``<runtime dir>/control.sock``;
+- ``mocapd person --next`` / ``--reacquire`` / ``mocapd person`` (several people in
+  view) ask the pipeline to follow someone else, or to choose again by the start rule, and
+  say whom it follows.
 
 Runtime dir: ``$MOCAPD_RUNTIME_DIR``, else ``$RUNTIME_DIRECTORY`` (systemd
 ``RuntimeDirectory=``), else ``$XDG_RUNTIME_DIR/mocapd``, else
@@ -17,11 +20,18 @@ make ``/tmp/mocapd-<uid>`` first and answer ``mocapd estop`` themselves. One dae
 (``control.lock`` beside it, flock'd): a second is refused (:class:`ControlInUse`).
 
 Wire format: the client sends one line of JSON ``{"cmd": "estop" | "clear" |
-"status"}`` and reads one line of JSON back: ``{"ok": true, "estop": bool,
-"reason": str, "trips": int, "sinks": {...stats...}}`` or ``{"ok": false,
-"error": str}``. The reply to a clear also has ``"cleared": bool``: a clear does not take
-while an e-stop input (``estop_input``) is active; then ``estop`` stays true and ``reason``
-says which input.
+"status"}`` or ``{"cmd": "person", "action": "next" | "reacquire"}`` and reads one line
+of JSON back: ``{"ok": true, "estop": bool, "reason": str, "trips": int, "sinks":
+{...stats...}}`` (and ``"person"``: the pipeline's ``stats()["person"]``, where it has one:
+``followed`` [x, y, z] world metres or null, ``views``, ``pending``, ``requests``, ``switches``,
+``last`` {id, action, result, message, followed}) or ``{"ok": false, "error": str}``. The
+reply to a clear also has ``"cleared": bool``: a clear does not take while an e-stop input
+(``estop_input``) is active; then ``estop`` stays true and ``reason`` says which input. The
+reply to a person request also has ``"requested": {"id": int, "action": str}``: the
+pipeline takes it at its next frame set and decides over the sets after (a ``next`` within
+``PERSON_SWITCH_S``); its outcome is ``person.last`` once ``last.id`` is that id (a later
+``id`` there: it was replaced by a later request). A daemon without a person check (one
+camera, no calibrated rig) refuses it (``ok: false``, the reason).
 """
 
 from __future__ import annotations
@@ -165,8 +175,9 @@ class ControlServer:
 
     ``target`` is a :class:`~mocapd.daemon.sinks.SinkFanout` or anything with
     ``estop(latched=True)``, ``clear_estop()`` (or ``estop(latched=False)``),
-    ``estopped`` and ``stats()`` (the daemon's Pipeline). ``on_estop`` /
-    ``on_clear``, when given, are called instead (e.g. the service's own
+    ``estopped`` and ``stats()`` (the daemon's Pipeline), and for ``person`` requests
+    ``request_person(action) -> {"id", "action"}`` (raising MocapError when it cannot).
+    ``on_estop`` / ``on_clear``, when given, are called instead (e.g. the service's own
     request flags); they run in the control thread and must not block.
     """
 
@@ -255,7 +266,20 @@ class ControlServer:
             return {"ok": False, "error": f"bad request: {e}"}
         cmd = msg.get("cmd")
         t = self.fanout
-        if cmd == "estop":
+        requested = None
+        if cmd == "person":
+            action = msg.get("action")
+            if action not in PERSON_ACTIONS:
+                return {"ok": False, "error": f"person: action {action!r}: one of {', '.join(PERSON_ACTIONS)}"}
+            ask = getattr(t, "request_person", None)
+            if ask is None:
+                return {"ok": False, "error": "person: this daemon cannot switch the person it follows"}
+            try:
+                requested = ask(action)
+            except MocapError as e:
+                return {"ok": False, "error": str(e)}
+            log.info("person %s requested by control socket (request %s)", action, requested.get("id"))
+        elif cmd == "estop":
             if self.on_estop is not None:
                 self.on_estop()
                 self._settle(t, True)
@@ -271,13 +295,17 @@ class ControlServer:
             else:
                 t.estop(latched=False)
         elif cmd != "status":
-            return {"ok": False, "error": f"unknown command {cmd!r} (estop, clear, status)"}
+            return {"ok": False, "error": f"unknown command {cmd!r} (estop, clear, status, person)"}
         latch = getattr(t, "latch", None)
         st = t.stats() if hasattr(t, "stats") else {}
         sinks = st.get("sinks", st) if isinstance(st, dict) else {}
         estop = bool(getattr(t, "estopped", latch.tripped if latch else False))
         out = {"ok": True, "pid": os.getpid(), "estop": estop, "reason": _reason(latch, sinks) if estop else "",
                "trips": latch.trips if latch else 0, "sinks": _jsonable(sinks)}
+        if isinstance(st, dict) and isinstance(st.get("person"), dict):
+            out["person"] = _jsonable(st["person"])
+        if requested is not None:
+            out["requested"] = _jsonable(requested)
         if cmd == "clear":
             out["cleared"] = not estop
             if estop:  # an e-stop input still active: the clear did not take
@@ -428,8 +456,9 @@ def install_estop_signal(fanout, signum: int = signal.SIGUSR1) -> Callable[[], N
     return lambda: signal.signal(signum, old)
 
 
-def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0) -> dict:
-    """Send one command to a running daemon; raises DeviceNotAvailable when none listens,
+def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0, **fields) -> dict:
+    """Send one command (and its ``fields``: ``action=`` for ``person``) to a running daemon;
+    raises DeviceNotAvailable when none listens,
     :class:`UnsafeRuntimeDir` when the socket's folder or its server is not to be trusted
     (see :func:`check_runtime_dir`; the server's uid by SO_PEERCRED where there is one).
     Without ``path``: the first of :func:`client_socket_paths` that exists."""
@@ -455,7 +484,7 @@ def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0)
             raise UnsafeRuntimeDir(f"control socket {p} is served by {_user(cred[1])} (pid {cred[0]}), "
                                    f"not by {_user(folder.st_uid)} who owns its folder: not a mocapd to "
                                    f"trust; refusing to talk to it")
-        s.sendall((json.dumps({"cmd": cmd}) + "\n").encode())
+        s.sendall((json.dumps({**fields, "cmd": cmd}) + "\n").encode())
         line = _readline(s)
     except (FileNotFoundError, ConnectionRefusedError) as e:
         raise DeviceNotAvailable(f"no running mocapd at {p} ({e.strerror})") from e

@@ -227,6 +227,15 @@ class _PipelineProxy:
         p = self.svc.pipeline
         return p.stats() if p is not None else {}
 
+    def request_person(self, action: str) -> dict:
+        """``mocapd person``: to the pipeline that runs now (a reload's next one starts by the
+        start rule)."""
+        p = self.svc.pipeline
+        if p is None:
+            raise MocapError(f"person {action}: the daemon is still building its pipeline; ask again "
+                             "once it runs")
+        return p.request_person(action)
+
 
 class Service:
     """The daemon. ``components`` replaces the real stages (tests use fakes)."""

@@ -217,3 +217,136 @@ def test_a_request_the_pipeline_cannot_take_is_refused_naming_why():
     with pytest.raises(MocapError, match="person next: the person check needs a calibrated rig of two or more"):
         one.request_person("next")
     assert one.stats()["person"]["check"] is False and "calibrated rig" in one.stats()["person"]["off"]
+
+
+# ------------------------------------------------------------------ control socket and CLI
+class PersonTarget:
+    """What the control socket talks to (the service's pipeline proxy), with a person check
+    whose requests are decided (``result``, ``message``) once the status was read ``after`` times."""
+
+    estopped = False
+
+    def __init__(self, result="switched", message="now following the person at (1.30, 1.00, 0.40) m",
+                 after=2, refuse=None):
+        self.result, self.message, self.after, self.refuse = result, message, after, refuse
+        self.requests: list[str] = []
+        self.reads = 0
+
+    def estop(self, latched=True):
+        self.estopped = latched
+
+    def request_person(self, action):
+        if self.refuse:
+            raise MocapError(self.refuse)
+        self.requests.append(action)
+        self.reads = 0
+        return {"id": len(self.requests), "action": action}
+
+    def stats(self):
+        self.reads += 1
+        n = len(self.requests)
+        last = None
+        if n and self.reads > self.after:
+            last = {"id": n, "action": self.requests[-1], "result": self.result, "message": self.message,
+                    "followed": [1.3, 1.0, 0.4]}
+        return {"sinks": {}, "person": {
+            "check": True, "off": None, "followed": [0.0, 1.0, 0.0], "views": ["cam0", "cam1"],
+            "pending": self.requests[-1] if n and last is None else None, "requests": n, "switches": 0,
+            "last": last}}
+
+
+def test_the_control_socket_takes_a_person_request_and_refuses_a_bad_one_naming_it():
+    from mocapd.daemon.control import ControlServer
+
+    t = PersonTarget()
+    srv = ControlServer(t, "/nonexistent/control.sock")  # (handle only: nothing is bound)
+    r = srv.handle('{"cmd": "person", "action": "next"}')
+    assert r["ok"] and r["requested"] == {"id": 1, "action": "next"} and t.requests == ["next"]
+    assert r["estop"] is False and r["person"]["followed"] == [0.0, 1.0, 0.0]  # whom it follows now
+    assert srv.handle('{"cmd": "status"}')["person"]["views"] == ["cam0", "cam1"]
+    for line, why in (('{"cmd": "person", "action": "sideways"}', "person: action 'sideways': one of next, reacquire"),
+                      ('{"cmd": "person"}', "person: action None: one of next, reacquire"),
+                      ("person", "person: action None: one of next, reacquire")):
+        r = srv.handle(line)
+        assert r == {"ok": False, "error": why}, line
+    assert t.requests == ["next"]
+    assert "person" in srv.handle('{"cmd": "dance"}')["error"]  # the commands it knows, named
+    refused = ControlServer(PersonTarget(refuse="person next: the person check needs a calibrated rig"), "/x")
+    assert refused.handle('{"cmd": "person", "action": "next"}') == {
+        "ok": False, "error": "person next: the person check needs a calibrated rig"}
+
+    class NoPerson:  # a target without a person check (a fan-out)
+        estopped = False
+
+        def stats(self):
+            return {}
+
+    r = ControlServer(NoPerson(), "/x").handle('{"cmd": "person", "action": "reacquire"}')
+    assert r == {"ok": False, "error": "person: this daemon cannot switch the person it follows"}
+    assert "person" not in ControlServer(NoPerson(), "/x").handle("status")
+
+
+def test_the_service_proxy_refuses_a_person_request_while_the_daemon_starts():
+    import types
+
+    from mocapd.daemon.service import _PipelineProxy
+
+    with pytest.raises(MocapError, match="still building its pipeline"):
+        _PipelineProxy(types.SimpleNamespace(pipeline=None)).request_person("next")
+
+
+@pytest.fixture
+def served(tmp_path):
+    """(start(target) -> socket path): a control socket served for the test."""
+    from mocapd.daemon.control import start_control
+
+    servers = []
+
+    def start(target):
+        sock = tmp_path / "run" / "control.sock"
+        servers.append(start_control(target, sock))
+        return str(sock)
+
+    yield start
+    for s in servers:
+        s.stop()
+
+
+def test_mocapd_person_next_waits_for_the_outcome_and_says_it(served, capsys):
+    from mocapd.daemon.cli import main as cli_main
+
+    t = PersonTarget()
+    sock = served(t)
+    assert cli_main(["person", "--next", "--socket", sock]) == 0
+    assert capsys.readouterr().out == "person next: now following the person at (1.30, 1.00, 0.40) m\n"
+    assert t.requests == ["next"] and t.reads > 2  # it read the status until the outcome came
+    t.result, t.message = "kept", "no other person seen by two views that agree within 2 s: still following ..."
+    assert cli_main(["person", "--next", "--socket", sock]) == 1  # asked, not done
+    assert "mocapd person: next: no other person seen" in capsys.readouterr().err
+    t.result, t.message = "reacquired", "now following the person at (0.00, 1.00, 0.00) m: a person"
+    assert cli_main(["person", "--reacquire", "--socket", sock]) == 0 and t.requests[-1] == "reacquire"
+    assert "person reacquire: now following" in capsys.readouterr().out
+    # only asking, and only looking
+    assert cli_main(["person", "--next", "--wait", "0", "--socket", sock]) == 0
+    assert "requested (request 4)" in capsys.readouterr().out
+    assert cli_main(["person", "--socket", sock]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("following the person at (0.00, 1.00, 0.00) m, seen by cam0, cam1") and len(t.requests) == 4
+    t.after = 10**6  # never decided
+    assert cli_main(["person", "--next", "--wait", "0.3", "--socket", sock]) == 1
+    assert "not decided within 0.3 s" in capsys.readouterr().err
+
+
+def test_mocapd_person_says_no_daemon_and_a_refusal_as_mocapd_estop_does(served, tmp_path, capsys):
+    from mocapd.daemon.cli import main as cli_main
+
+    assert cli_main(["person", "--next", "--socket", str(tmp_path / "nothing" / "control.sock")]) == 1
+    assert "mocapd person: no running mocapd at" in capsys.readouterr().err
+    sock = served(PersonTarget(refuse="person next: the person check needs a calibrated rig of two or more cameras"))
+    assert cli_main(["person", "--next", "--socket", sock]) == 1
+    assert "mocapd person: daemon refused: person next: the person check needs a calibrated rig" in \
+        capsys.readouterr().err
+    assert cli_main(["person", "--next", "--wait", "-1", "--socket", sock]) == 2
+    assert "--wait -1.0: seconds, 0 or more" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # one action at a time (argparse)
+        cli_main(["person", "--next", "--reacquire"])
