@@ -86,3 +86,103 @@ def test_the_rig_follows_the_person_in_the_middle_of_the_capture_volume(multi_ru
     # views 1 and 2 had started on the woman: pointed at the man, they were left out only then
     other = run.stats["other_person"]
     assert set(other) <= {"cam01", "cam02"} and sum(other.values()) <= 4, other
+
+
+# the frame sets the operator's requests are taken at; after set 18 the views' own picks (the
+# most confident, larger detection) are split two and two as at start (at set 20 view 4's is
+# the woman: three views on her, and the start rule would take her)
+NEXT_AT, REACQUIRE_AT = 8, 18
+
+
+@pytest.fixture(scope="module")
+def switch_run(pose2sim_multiperson):
+    """The same 30 frames, the operator asking ``next`` at set 8 and ``reacquire`` at set 18
+    (made while cam01 perceives that frame, so the pipeline takes each at that set)."""
+    from mocapd.calibration.formats import import_qca
+    from mocapd.daemon.config import load_config, validate_dict
+    from mocapd.daemon.pipeline import default_components
+    from mocapd.daemon.replay import replay_config, run_replay
+
+    cams = import_qca(pose2sim_multiperson / "calibration" / "Calib.qca.txt")
+    comp = default_components()
+    own: dict[str, list] = {v: [] for v in VIEWS}
+    replies = {}
+    held = []
+
+    class Hold:  # run_replay hands its "preview" the pipeline: the requests go to it
+        def watch(self, pipe):
+            held.append(pipe)
+
+    make = comp.make_detector
+
+    def make_detector(mcfg, with_mask=False):
+        det = make(mcfg, with_mask=with_mask)
+        process = det.process
+
+        def recorded(frame):
+            t = len(own[frame.camera])
+            if frame.camera == "cam01" and t in (NEXT_AT, REACQUIRE_AT):
+                replies[t] = held[0].request_person("next" if t == NEXT_AT else "reacquire")
+            kp = process(frame)
+            own[frame.camera].append(kp)
+            return kp
+
+        det.process = recorded
+        return det
+
+    comp = dataclasses.replace(comp, make_detector=make_detector)
+    base = load_config(None).model_dump(exclude={"source"})
+    base["model"] = {**base["model"], "warmup_runs": 0}
+    cfg = replay_config([pose2sim_multiperson / "videos" / f"{v}.mp4" for v in VIEWS],
+                        validate_dict(base, "<test>", check_files=False), outputs=False)
+    run = run_replay(cfg, fast=True, calibration=cams, max_frames=N, components=comp, preview=Hold())
+    return run, own, cams, replies
+
+
+def _view_errors(r, own, cams, t):
+    """Each view's median distance (px) from the fused body to its own keypoints at set t."""
+    out = {}
+    for v in VIEWS:
+        kp = own[v][t]
+        ok = (kp.conf > 0) & (r.kp3d.conf > 0) if kp is not None else None
+        out[v] = float(np.median(np.linalg.norm(cams[v].project(r.kp3d.xyz_m[ok]) - kp.uv_px[ok], axis=-1))) \
+            if kp is not None and ok.sum() >= 3 else np.inf
+    return out
+
+
+def test_next_switches_the_rig_to_the_woman_and_reacquire_returns_to_the_man(switch_run):
+    """``next`` at set 8: the views on the man run their detector for someone else, three of
+    them find the woman (~1.6 m beside him), and from set 9 the rig follows her (the fit
+    restarting on her body); ``reacquire`` at set 18: the views pick as at start (two on each)
+    and the tie goes to the man again, in all four views from set 20."""
+    run, own, cams, replies = switch_run
+    res = run.results
+    assert len(res) == N and replies == {NEXT_AT: {"id": 1, "action": "next"},
+                                         REACQUIRE_AT: {"id": 2, "action": "reacquire"}}
+    pel = np.array([r.kp3d.xyz_m[19] for r in res])
+    man = pel[3:NEXT_AT + 1].mean(0)
+    woman = pel[NEXT_AT + 2:REACQUIRE_AT + 1].mean(0)
+    print("pelvis before next", man, "after", woman, "after reacquire", pel[REACQUIRE_AT + 2:].mean(0))
+    assert np.linalg.norm(woman - man) > 1.2  # another person, not the same one moved
+    assert np.linalg.norm(pel[NEXT_AT + 1:REACQUIRE_AT + 1] - woman, axis=-1).max() < 0.3
+    assert res[NEXT_AT + 1].tracking == "reacquired"  # a new body: the fit started afresh
+    # the views agree on her: at least three kept, each within 40 px of the fused body
+    for t in range(NEXT_AT + 2, REACQUIRE_AT + 1):
+        kept = [v for v in VIEWS if res[t].keypoints[v] is not None]
+        err = _view_errors(res[t], own, cams, t)
+        assert len(kept) >= 3 and max(err[v] for v in kept) < 40, (t, kept, err)
+    # reacquire: each view's own pick as at start, views 1 and 2 on the woman, 3 and 4 on the
+    # man (nearer his pelvis's projection than hers), and the start rule's tie to the man
+    t = REACQUIRE_AT + 1
+    picks = {v: ("man" if np.linalg.norm(own[v][t].uv_px[19] - cams[v].project(man[None])[0])
+                 < np.linalg.norm(own[v][t].uv_px[19] - cams[v].project(woman[None])[0]) else "woman")
+             for v in VIEWS}
+    assert picks == {"cam01": "woman", "cam02": "woman", "cam03": "man", "cam04": "man"}, picks
+    assert np.linalg.norm(pel[REACQUIRE_AT + 1:] - man, axis=-1).max() < 0.4
+    assert res[REACQUIRE_AT + 1].tracking == "reacquired"
+    for t in range(REACQUIRE_AT + 2, N):
+        assert all(res[t].keypoints[v] is not None for v in VIEWS), t
+        assert max(_view_errors(res[t], own, cams, t).values()) < 40, t
+    person = run.stats["person"]
+    assert person["switches"] == 1 and person["last"]["result"] == "reacquired"
+    assert "another person than before" in person["last"]["message"]
