@@ -68,8 +68,10 @@ REANCHOR_NS = 500_000_000
 REANCHOR_FRAMES = 3
 _CLOCK_JUMPED = object()  # in _CameraWorker._order's list: the camera's next frames are of a new epoch
 # "next": how long (the sets' own time) the views look for someone else before the rig keeps
-# the person it followed
+# the person it followed, and how often a view on that person runs its person detector for
+# someone else meanwhile (a detection costs about a tracked frame: 25 ms of 35 on 1088x1920)
 PERSON_SWITCH_S = 2.0
+PERSON_LOOK_EVERY_S = 0.1
 
 
 # ------------------------------------------------------------------ components
@@ -1359,9 +1361,12 @@ class Pipeline:
             self._rig_views = tuple(n for n in names if n in keep)
         if self._person_reacquire is not None and not reacquire:
             self._person_reacquired(choice, names, ts)
-        if sw is not None and ts > sw["deadline_ns"]:
+        if sw is not None and not sw["since_ns"] <= ts <= sw["deadline_ns"]:  # (or a clock that went back)
             self._person_kept(sw)
             sw = None
+        look = sw is not None and ts - sw["looked_ns"] >= PERSON_LOOK_EVERY_S * 1e9
+        if look:
+            sw["looked_ns"] = ts
         out = views
         if keep is not None:  # (None: nobody seen by two agreeing views, nobody followed: each view its own)
             out = dict(views)
@@ -1369,14 +1374,14 @@ class Pipeline:
                 v = views[n]
                 det = self.workers[n].detector if n in self.workers else None
                 if n in keep:
-                    if sw is not None:  # on the person followed so far: look again for someone else
+                    if look:  # on the person followed so far: look again for someone else
                         self._look_elsewhere(det, assoc, cams[n], body, v)
                     continue
                 if v.kp is not None:
                     self._other_person[n] = self._other_person.get(n, 0) + 1
                     out[n] = _View(v.frame, None, v.trace)
                 if sw is not None:  # a "next" in progress: a view on someone else is left to them
-                    if v.kp is None:
+                    if v.kp is None and look:
                         self._look_elsewhere(det, assoc, cams[n], body, v)
                     continue
                 redirect = getattr(det, "redirect", None)
@@ -1434,9 +1439,9 @@ class Pipeline:
         """Take the operator's request waiting for this set (the coordinator, in
         :meth:`_check_person`). ``"next"``: from this set on, for up to ``PERSON_SWITCH_S`` of
         the sets' time, the views on the person followed (``target``) run their person detector
-        for someone else (``look_elsewhere``) and the rig takes the first other person two views
-        agree on (the most views, ties nearest the middle); until then it keeps its person, and
-        after it keeps it for good (``kept``). With nobody followed there is nothing to switch
+        for someone else (``look_elsewhere``, every ``PERSON_LOOK_EVERY_S``) and the rig takes
+        the first other person two views agree on (the most views, ties nearest the middle);
+        until then it keeps its person, and after it keeps it for good (``kept``). With nobody followed there is nothing to switch
         from. ``"reacquire"``: True (the views start afresh after this set; the rig chooses by
         the start rule on the next one). An earlier request still in progress is dropped."""
         with self._person_lock:
@@ -1458,7 +1463,8 @@ class Pipeline:
             self._person_outcome(rid, action, "nobody", "nobody is followed: nothing to switch from (the rig "
                                  "takes the person most views agree on as soon as two views agree)")
             return False
-        self._person_switch = {"id": rid, "avoid": was, "deadline_ns": deadline}
+        self._person_switch = {"id": rid, "avoid": was, "since_ns": ts, "deadline_ns": deadline,
+                               "looked_ns": ts - int(PERSON_LOOK_EVERY_S * 1e9)}
         log.info("person next (request %d): looking for someone other than the person at %s",
                  rid, _where(was))
         return False
@@ -1483,7 +1489,7 @@ class Pipeline:
         """The sets after a reacquire: the start rule's choice (or, after PERSON_SWITCH_S, nobody)."""
         rea = self._person_reacquire
         if choice is None:
-            if ts > rea["deadline_ns"]:
+            if not rea["ts"] <= ts <= rea["deadline_ns"]:  # (or a clock that went back)
                 self._person_reacquire = None
                 self._person_outcome(rea["id"], "reacquire", "nobody",
                                      f"no two views agree on anyone within {PERSON_SWITCH_S:g} s: nobody "

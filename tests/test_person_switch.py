@@ -179,9 +179,10 @@ def test_next_follows_the_other_person_and_reacquire_returns_to_the_start_rule()
 
 
 def test_next_with_nobody_else_in_view_keeps_the_person_and_says_so(monkeypatch, caplog):
-    """One person: "next" makes the views look for someone else on each set for PERSON_SWITCH_S
-    (0.2 s here: 10 sets), none is found, the rig keeps its person (every view, every set, no
-    restart of the fit) and says so; before the request the check asked nothing of any view."""
+    """One person: "next" makes the views look for someone else every PERSON_LOOK_EVERY_S
+    (0.1 s: 5 sets) for PERSON_SWITCH_S (0.2 s here: 10 sets), none is found, the rig keeps its
+    person (every view, every set, no restart of the fit) and says so; before the request the
+    check asked nothing of any view."""
     monkeypatch.setattr(pipeline_mod, "PERSON_SWITCH_S", 0.2)
     world = World([A], dict.fromkeys(NAMES, 0), {5: "next"})
     with caplog.at_level("INFO", logger="mocapd.daemon.pipeline"):
@@ -189,7 +190,8 @@ def test_next_with_nobody_else_in_view_keeps_the_person_and_says_so(monkeypatch,
     assert all(near(r, A) for r in res) and all(r.tracking == "tracking" for r in res)
     assert all(all(r.keypoints[n] is not None for n in NAMES) for r in res)
     seqs = sorted({s for _, s, _ in world.asks})
-    assert seqs == list(range(6, 17)) and {what for *_, what in world.asks} == {"elsewhere"}
+    assert seqs == [6, 11, 16] and {what for *_, what in world.asks} == {"elsewhere"}
+    assert len(world.asks) == 12  # every view, each time
     p = st["person"]
     assert p["last"]["result"] == "kept" and p["switches"] == 0 and p["pending"] is None
     assert "no other person seen by two views that agree within 0.2 s" in p["last"]["message"]
@@ -202,6 +204,38 @@ def test_next_with_nobody_followed_says_there_is_nothing_to_switch_from():
     _, st = run(world, 8)
     assert st["person"]["followed"] is None and st["person"]["last"]["result"] == "nobody"
     assert "nobody is followed" in st["person"]["last"]["message"] and world.asks == []
+
+
+def test_a_next_in_progress_ends_when_the_sets_clock_goes_back():
+    """A camera clock that restarts (a reconnect) puts the sets before the request's time: the
+    "next" ends there (kept), it does not wait for its old clock's deadline."""
+    from mocapd.daemon.pipeline import _View
+    from mocapd.drivers.frame import Frame
+
+    world = World([A], dict.fromkeys(NAMES, 0))
+    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
+    comp.make_detector, comp.association = world.make_detector, association
+    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
+    for w in pipe.workers.values():
+        w.prepare()
+
+    def check(ts, seq):  # one frame set through the person check, as the coordinator does
+        views = {}
+        for n in NAMES:
+            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq)
+            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
+        return pipe._check_person(views)
+
+    check(10_000_000_000, 0)
+    pipe.request_person("next")
+    check(10_020_000_000, 1)
+    assert pipe.stats()["person"]["pending"] == "next"
+    check(10_040_000_000, 2)
+    assert pipe.stats()["person"]["pending"] == "next"  # 2 s to go on its clock
+    check(5_000_000, 3)
+    p = pipe.stats()["person"]
+    assert p["pending"] is None and p["last"]["result"] == "kept"
+    assert p["followed"] == pytest.approx(A[HIP], abs=0.01)
 
 
 def test_a_request_the_pipeline_cannot_take_is_refused_naming_why():
