@@ -23,8 +23,9 @@ Wire format: the client sends one line of JSON ``{"cmd": "estop" | "clear" |
 "status"}`` or ``{"cmd": "person", "action": "next" | "reacquire"}`` and reads one line
 of JSON back: ``{"ok": true, "estop": bool, "reason": str, "trips": int, "sinks":
 {...stats...}}`` (and ``"person"``: the pipeline's ``stats()["person"]``, where it has one:
-``followed`` [x, y, z] world metres or null, ``views``, ``pending``, ``requests``, ``switches``,
-``last`` {id, action, result, message, followed}) or ``{"ok": false, "error": str}``. The
+``check`` bool and ``off`` (why not), ``followed`` [x, y, z] world metres or null, ``views``,
+``pending``, ``requests``, ``switches``, ``last`` {id, action, result: switched | kept |
+reacquired | nobody, message, followed}) or ``{"ok": false, "error": str}``. The
 reply to a clear also has ``"cleared": bool``: a clear does not take while an e-stop input
 (``estop_input``) is active; then ``estop`` stays true and ``reason`` says which input. The
 reply to a person request also has ``"requested": {"id": int, "action": str}``: the
