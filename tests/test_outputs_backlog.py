@@ -20,6 +20,7 @@ import math
 import os
 import select
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -551,3 +552,35 @@ def test_a_reply_wait_counts_the_bytes_queued_ahead_of_its_request():
         assert time.monotonic() - t0 < 0.19
     finally:
         link.close()
+
+
+def test_closing_a_port_that_does_not_drain_holds_the_sink_thread_at_most_a_second(caplog):
+    """A tty's close waits for its queue to drain (30 s on most adapters): after a stall fault
+    that held the sink's thread, e-stop handling included. The close now goes on in the
+    background after SERIAL_CLOSE_WAIT_S, said once; the port is released when it ends."""
+    from mocapd.drivers.outputs import hardware
+
+    dev = SlowUart("stuck", time.monotonic, bytes_per_s=100)
+    dev.close_gate = gate = threading.Event()
+    link = SerialLink("slowuart://stuck", baudrate=1000)
+    link.open()
+    port = link.serial
+    t0 = time.monotonic()
+    with caplog.at_level(logging.WARNING, logger="mocapd.drivers.outputs.hardware"):
+        link.close()
+    waited = time.monotonic() - t0
+    assert hardware.SERIAL_CLOSE_WAIT_S - 0.05 <= waited < hardware.SERIAL_CLOSE_WAIT_S + 2.0
+    assert not link.is_open and port.is_open  # still closing, in the background
+    assert [r.getMessage() for r in caplog.records if "goes on in the background" in r.getMessage()]
+    gate.set()
+    deadline = time.monotonic() + 5
+    while port.is_open and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not port.is_open
+    dev.close_gate = None
+    t0 = time.monotonic()
+    link.open()  # a port that closes at once: no wait, nothing said
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="mocapd.drivers.outputs.hardware"):
+        link.close()
+    assert time.monotonic() - t0 < hardware.SERIAL_CLOSE_WAIT_S and not caplog.records

@@ -30,6 +30,7 @@ import math
 import os
 import select
 import struct
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -50,6 +51,8 @@ DEFAULT_BAUD = {"maestro": 115200, "dynamixel": 57600, "ssc32": 9600,
 # (LatestWins), or for two 512-byte USB packets' wire time where that is longer (a USB-serial
 # driver counts down a packet when the adapter has taken all of it: at 9600 baud 0.53 s each)
 BACKLOG_STALL_S = 0.5
+# how long SerialLink.close waits for the port's close (a tty's waits for its queue to drain)
+SERIAL_CLOSE_WAIT_S = 1.0
 
 
 # ------------------------------------------------------------------ transports
@@ -207,12 +210,29 @@ class SerialLink:
             time.sleep(0.0002)
 
     def close(self) -> None:
+        """Close the port, waiting at most :data:`SERIAL_CLOSE_WAIT_S`. A tty's close waits for
+        what is queued to drain (the kernel's closing_wait: 30 s on most UARTs and USB
+        adapters), so closing an adapter that stopped draining held the sink's thread that
+        long, e-stop handling included; then the close goes on in a thread of its own (the
+        bytes still have their chance to go out: a safe-off written just before), and the port
+        stays held by it until it ends (a reconnect meanwhile finds it in use: reported,
+        retried)."""
         s, self.serial, self._fd = self.serial, None, None
-        if s is not None:
+        if s is None:
+            return
+
+        def close_port():
             try:
                 s.close()
-            except Exception:  # closing a port that vanished must not raise
+            except Exception:  # noqa: BLE001 - closing a port that vanished must not raise
                 pass
+
+        t = threading.Thread(target=close_port, name=f"close {self.url}", daemon=True)
+        t.start()
+        t.join(SERIAL_CLOSE_WAIT_S)
+        if t.is_alive():
+            log.warning("serial port %s: closing waits for its queued output to drain (the adapter does not "
+                        "take it); it goes on in the background", self.url)
 
 
 def _plain_posix_port(port) -> bool:

@@ -13,6 +13,8 @@ A pseudo-terminal cannot stand in for this: Linux keeps no output count for a pt
 
 from __future__ import annotations
 
+import threading
+
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException, SerialTimeoutException
 
 DEVICES: dict[str, SlowUart] = {}
@@ -25,6 +27,8 @@ class SlowUart:
         self.received = bytearray()
         self.stuck = False
         self.discarded = 0  # bytes dropped by reset_output_buffer
+        # a tty's close waits for its queue to drain (closing_wait): set, close() waits for it
+        self.close_gate: threading.Event | None = None
         self.flushed_at: list[int] = []  # len(received) at each reset_output_buffer
         self.queued_at_write: list[int] = []  # the queue ahead of each write
         self._t = clock()
@@ -63,6 +67,8 @@ class Serial(SerialBase):
         self.is_open = True
 
     def close(self):
+        if self.is_open and self.dev.close_gate is not None:
+            self.dev.close_gate.wait()
         if self.is_open:
             # a tty closed with output pending: the kernel drops it (after its closing wait)
             self.dev.queue.clear()
