@@ -60,7 +60,8 @@ def add_arguments(p) -> None:
     _board_args(pi)
     pi.add_argument("--name", default=None, help="camera name (default: the first image's folder name)")
     pi.add_argument("--k3", action="store_true", help="also fit the k3 radial term")
-    pi.add_argument("--png", default=None, help="detections contact sheet (default: beside --out)")
+    pi.add_argument("--png", default=None, help="detections contact sheet (default: beside --out); an existing "
+                    "file is replaced only when it is a sheet this command wrote")
     pi.add_argument("--out", required=True, help="calibration TOML; an existing file keeps its other cameras")
 
     pe = sub.add_parser("extrinsics", help="poses of several cameras from synchronised board views")
@@ -113,15 +114,12 @@ BOARD_IMAGE_MARK = "mocapd calibrate board"
 
 
 def _board_png(args) -> int:
-    import cv2
-
     from mocapd.calibration.intrinsics import CalibrationError, image_out_problem
     from mocapd.daemon.errors import ConfigError
     from mocapd.daemon.writable import (
         foreign_file,
-        mark_image,
         overwrite_refusal,
-        replace_atomically,
+        write_marked_image,
         write_problem,
     )
 
@@ -149,12 +147,10 @@ def _board_png(args) -> int:
     if board.kind == "charuco":
         marker = board.marker_m if board.marker_m is not None else 0.75 * board.square_m
         what_board += f", markers {marker * 1000:g} mm, {board.dictionary}"
-    ok, buf = cv2.imencode(out.suffix.lower(), img)
-    if not ok:
-        raise CalibrationError(f"cannot encode the board as {out.suffix} for {args.out}")
-    data = mark_image(buf.tobytes(), BOARD_IMAGE_MARK, what_board)
     try:
-        replace_atomically(out, lambda tmp: tmp.write_bytes(data))
+        write_marked_image(out, img, BOARD_IMAGE_MARK, what_board)
+    except ValueError as e:
+        raise CalibrationError(str(e)) from e
     except OSError as e:
         raise CalibrationError(f"cannot write {args.out}: {e.strerror or e}") from e
     print(f"wrote {args.out}: {board.kind} {c + 1}x{r + 1} squares ({c}x{r} inner corners); print it so a "
@@ -239,8 +235,13 @@ def _merge_into(out: Path, cams: dict, metadata: dict) -> tuple[dict, dict]:
 
 
 def _intrinsics(args) -> int:
-    from mocapd.calibration.intrinsics import calibrate_intrinsics, image_out_problem
+    from mocapd.calibration.intrinsics import (
+        DETECTIONS_IMAGE_MARK,
+        calibrate_intrinsics,
+        image_out_problem,
+    )
     from mocapd.daemon.errors import ConfigError
+    from mocapd.daemon.writable import foreign_file, overwrite_refusal
 
     board = _board(args)
     out = _out_toml(args.out)
@@ -252,6 +253,12 @@ def _intrinsics(args) -> int:
     why = image_out_problem(png)
     if why:
         raise ConfigError(f"--png {png}: {why}")
+    # an explicit --png replaces only a sheet this command wrote (known by its mark: a user's
+    # photo of that name is not one); the default name beside --out is mocapd's own, where an
+    # earlier sheet (unmarked before the mark existed) is replaced, anything but an image is not
+    what = foreign_file(png, "image", image_mark=DETECTIONS_IMAGE_MARK if args.png else None)
+    if what is not None:
+        raise ConfigError(overwrite_refusal("--png", png, what, "a detections sheet of mocapd calibrate intrinsics"))
     cams, meta = _merge_into(out, {}, {})  # an unreadable --out is said before the detection work
     # (calibrate_intrinsics names a source that does not exist before any detection, too)
     res = calibrate_intrinsics(args.images, board, name=name, progress=not args.no_progress, k3=args.k3,

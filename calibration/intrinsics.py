@@ -23,6 +23,7 @@ import numpy as np
 
 from mocapd.calibration.camera import CameraModel
 from mocapd.daemon.errors import MocapError
+from mocapd.daemon.writable import write_marked_image
 from mocapd.drivers.cameras import cv2_capture
 
 log = logging.getLogger(__name__)
@@ -31,6 +32,9 @@ IMAGE_SUFFIXES = set(cv2_capture.IMAGE_SUFFIXES)
 VIDEO_SUFFIXES = set(cv2_capture.VIDEO_SUFFIXES)
 _SUBPIX = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
 # what a board image or detections sheet may be written as (lossless first)
+#: what a detections sheet carries (:func:`~mocapd.daemon.writable.mark_image`): an explicit
+#: ``calibrate intrinsics --png`` replaces only a sheet that has it
+DETECTIONS_IMAGE_MARK = "mocapd calibrate intrinsics"
 IMAGE_OUT_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".jpg", ".jpeg")
 
 
@@ -463,7 +467,8 @@ def save_detections_png(board: Board, res: IntrinsicsResult, path: str | Path, c
     why = image_out_problem(p)
     if why:
         raise CalibrationError(f"{p}: {why}")
-    p.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(p), sheet):
-        raise CalibrationError(f"cannot write {p}")
+    try:
+        write_marked_image(p, sheet, DETECTIONS_IMAGE_MARK, f"RMS {res.rms_px:.3f} px")
+    except (ValueError, OSError) as e:
+        raise CalibrationError(f"cannot write {p}: {getattr(e, 'strerror', None) or e}") from e
     return p

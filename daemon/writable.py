@@ -20,7 +20,7 @@ import numpy as np
 
 from mocapd.daemon.errors import MocapError
 
-__all__ = ["foreign_file", "image_marked", "mark_image", "npz_path", "replace_atomically", "save_npz_deterministic", "same_file", "write_problem"]
+__all__ = ["foreign_file", "image_marked", "mark_image", "npz_path", "replace_atomically", "save_npz_deterministic", "same_file", "write_marked_image", "write_problem"]
 
 
 def same_file(out: str | Path, other: str | Path | None) -> bool:
@@ -155,6 +155,20 @@ def mark_image(data: bytes, mark: str, note: str = "") -> bytes:
     if fmt == "tiff":
         return _tiff_described(data, text.encode("latin-1", errors="replace"))
     return data
+
+
+def write_marked_image(path: str | Path, img, mark: str, note: str = "") -> Path:
+    """Encode ``img`` (OpenCV's BGR or grey array) in ``path``'s format, :func:`mark_image` it
+    with ``mark`` (and ``note``), and put it at ``path`` atomically (:func:`replace_atomically`).
+    Raises ValueError when OpenCV cannot encode that format, OSError when it cannot be written."""
+    import cv2
+
+    path = Path(path)
+    ok, buf = cv2.imencode(path.suffix.lower(), img)
+    if not ok:
+        raise ValueError(f"cannot encode an image as {path.suffix or 'suffix-less'} for {path}")
+    data = mark_image(buf.tobytes(), mark, note)
+    return replace_atomically(path, lambda tmp: tmp.write_bytes(data))
 
 
 def _tiff_described(data: bytes, text: bytes) -> bytes:

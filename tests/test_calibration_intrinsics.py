@@ -137,6 +137,25 @@ def test_cli_intrinsics_merges_into_existing_file(tmp_path, capsys):
     assert (tmp_path / "calib_cam07_detections.png").exists()
     assert "RMS" in capsys.readouterr().out
 
+    # --png: its own earlier sheet is replaced, a user's image of that name is not (it was, without
+    # a word); the default name beside --out is mocapd's and is replaced as it was
+    from mocapd.calibration.intrinsics import DETECTIONS_IMAGE_MARK
+    from mocapd.daemon.writable import image_marked
+
+    sheet = tmp_path / "sheet.png"
+    argv = ["calibrate", "intrinsics", str(d), "--board", "charuco", "--corners", "7x5", "--square-mm", "40",
+            "--out", str(out), "--no-progress", "--png", str(sheet)]
+    assert main(argv) == 0 and image_marked(sheet, DETECTIONS_IMAGE_MARK)
+    assert main(argv) == 0 and cv2.imread(str(sheet)) is not None
+    photo = cv2.imencode(".png", np.full((20, 30, 3), 90, np.uint8))[1].tobytes()
+    sheet.write_bytes(photo)
+    capsys.readouterr()
+    assert main(argv) == 2 and sheet.read_bytes() == photo
+    assert (f"--png {sheet}: exists and is an image, not a detections sheet of mocapd calibrate intrinsics; "
+            "refusing to overwrite it") in capsys.readouterr().err
+    (tmp_path / "calib_cam07_detections.png").write_bytes(photo)  # (an unmarked sheet of before)
+    assert main(argv[:-2]) == 0 and image_marked(tmp_path / "calib_cam07_detections.png", DETECTIONS_IMAGE_MARK)
+
 
 def test_cli_board_png_is_detectable(tmp_path):
     from mocapd.daemon.cli import main
