@@ -12,7 +12,8 @@ K must have finite positive fx, fy and last row (0, 0, 1). OUT (npz): ``poses (T
 ``betas (B,)`` (the sequence's one shape: its posterior over all frames, the shape
 prior counted once; B the body model's number of shape components, 10 for the open body
 and SMPL files),
-``trans (T, 3)``, ``scale (T,)``, ``kp3d_fit (T, 26, 3)``, ``tracking (T,)``.
+``trans (T, 3)``, ``scale (T,)``, ``kp3d_fit (T, 26, 3)``, ``tracking (T,)``, ``gender`` (the
+body model's, "neutral" where it does not say; as replay's POSES.npz).
 
 Frames are fitted with the streaming fitter (KAMA on the first frame, then warm-started
 refinement), forward and backward, then once more with each frame pulled towards its
@@ -463,7 +464,8 @@ def main(args) -> int:
         err = np.linalg.norm(out["kp3d_fit"] - data["kp3d"], axis=-1)
     w = np.where(np.isfinite(err), c, 0.0)
     mean_err = float((np.where(w > 0, err, 0.0) * w).sum() / max(w.sum(), 1e-12))
-    _save(out_path, out)
+    # (the body model's gender, as replay's POSES.npz has it: "neutral" where the model does not say)
+    _save(out_path, {**out, "gender": np.array(getattr(body, "gender", None) or "neutral", dtype="<U16")})
     lost = int(np.count_nonzero(out["tracking"] == "lost"))
     err_txt = f"mean keypoint error {1e3 * mean_err:.1f} mm" if lost < T else "no keypoint error (no frame fitted)"
     # (the path written stays the line's end, where the README and scripts find it)

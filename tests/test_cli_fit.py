@@ -63,6 +63,20 @@ def test_fit_round_trip(tmp_path, body_file, capsys):
     assert np.linalg.norm(fit - kp, axis=-1)[ok].mean() < 0.005
 
 
+def test_fit_out_says_the_body_models_gender(tmp_path, body_file):
+    """OUT had no gender; now the body model's, as replay's POSES.npz (a model that does not
+    say: "neutral")."""
+    _, _, _, kp = _seq(2)
+    np.savez(tmp_path / "in.npz", kp3d=kp)
+    arrays = dict(np.load(body_file))
+    np.savez(tmp_path / "female.npz", **arrays, gender=np.array("female"))
+    for body, want in ((body_file, "neutral"), (tmp_path / "female.npz", "female")):
+        out = tmp_path / f"out_{want}.npz"
+        assert main(["fit", str(tmp_path / "in.npz"), "--out", str(out), "--body", str(body), "--iters", "2"]) == 0
+        with np.load(out) as z:
+            assert str(z["gender"]) == want
+
+
 def test_fit_with_kp2d_and_intrinsics(tmp_path, body_file):
     body, th, trans, kp = _seq(3)
     K = np.array([[1000.0, 0, 640], [0, 1000.0, 360], [0, 0, 1]])
