@@ -601,15 +601,18 @@ class HardwareSink(Sink):
                 self._error(e)
                 log.warning("output %s: stopping with the link down (%s): no safe-off sent", self.name, e)
         elif self.connected and not self.latch.tripped:
-            while (not self.safety.at_neutral(1e-6) and self.clock() < deadline
+            sent = True  # the last step went out (a step skipped for the link's backlog did not)
+            while ((not sent or not self.safety.at_neutral(1e-6)) and self.clock() < deadline
                    and not self.latch.tripped):  # fmt: skip
                 out = self.safety.ease_to_neutral(self.clock())
-                try:  # (a step skipped for the link's backlog: the next one goes on from it)
-                    self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi), self.clock())
+                try:  # (a skipped step: the next one goes on from it, neutral itself until it is sent)
+                    sent = self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi), self.clock())
                 except (DeviceError, SafetyError) as e:
                     self._error(e)
                     break
                 time.sleep(self.period)
+            if not self.latch.tripped:  # the ease's last steps go out before the off discards the queue
+                self.driver.wait_drained(deadline, self.clock)
         if self.connected:
             try:
                 self.driver.safe_off()

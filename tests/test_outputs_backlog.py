@@ -513,7 +513,6 @@ def test_the_gate_admits_a_frame_behind_at_most_its_own_size_and_faults_only_wit
     for k in range(100):  # draining 1 byte per look, for 2 s: no fault
         assert not g.admit(10, 1.0 + 0.02 * k)
         link.q -= 1
-    assert g.skipped == 103
     assert LatestWins(SerialLink("x", 9600)).stall_s == pytest.approx(2 * 512 * 10 / 9600)
     link.q = None  # a port that keeps no count
     assert g.admit(10, 5.0)
@@ -584,3 +583,51 @@ def test_closing_a_port_that_does_not_drain_holds_the_sink_thread_at_most_a_seco
     with caplog.at_level(logging.WARNING, logger="mocapd.drivers.outputs.hardware"):
         link.close()
     assert time.monotonic() - t0 < hardware.SERIAL_CLOSE_WAIT_S and not caplog.records
+
+
+def test_a_clean_stop_on_a_backlogged_link_reaches_neutral_before_the_off():
+    """A stop (no e-stop) eases to neutral, and the safe-off discards what is queued: on a
+    backlogged link the ease's last steps were skipped or still queued, and the discard took
+    them (the last target the Maestro took was ~1521 us, not the 1500 neutral). The ease now
+    sends neutral itself and lets the queue drain (within the stop's time) before the off.
+    Real time: the line drains 250 bytes a second."""
+    dev = SlowUart("stop", time.monotonic, bytes_per_s=250)
+    cfg = OutputConfig(kind="maestro", port="slowuart://stop", channels=channels("maestro", 2), rate_hz=50,
+                       ramp_s=0.1)
+    s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels), clock=time.monotonic)
+    s._connect(time.monotonic())
+    assert s.connected
+    end = time.monotonic() + 0.6
+    while time.monotonic() < end:
+        s.submit(elbows(0.6))
+        s._tick(time.monotonic())
+        time.sleep(PERIOD)
+    assert s.stats()["ticks_skipped_backlog"] > 0
+    s._shutdown(2.0)
+    dev.run_dry()
+    frames = maestro_frames(bytes(dev.received))
+    assert frames[-1] == [0.0, 0.0]  # the off
+    neutral = [c.neutral for c in cfg.channels]
+    assert frames[-2] == pytest.approx(neutral, abs=0.25), frames[-4:]  # (quarter-us units)
+    assert dev.discarded == 0
+
+
+def test_a_port_that_keeps_no_count_is_not_flushed_before_the_off(clock):
+    """rfc2217:// and socket:// say nothing of their queue, but rfc2217's reset_output_buffer
+    flushes the server's: whether a command was cut could not be known, so the SSC-32 got no ESC
+    (and a Dynamixel one off, which a cut Sync Write can swallow). Such a port is not flushed:
+    the off goes out behind what is queued, whole."""
+    dev = SlowUart("nocount", clock, bytes_per_s=600)
+    s = sink_on("slowuart://nocount", kind="ssc32", baudrate=115200)
+    try:
+        connected(s, clock)
+        s.driver.link._counted = False  # (as rfc2217:// and socket:// are)
+        dev.queue += b"#1P1600#2P1600T20\r" * 10
+        s.latch.trip("test")
+        clock.t = 0.1
+        s._tick(0.1)
+        assert s.safe_offs == 1 and dev.discarded == 0 and not dev.flushed_at
+        dev.run_dry()
+        assert bytes(dev.received).endswith(b"T20\r#1P0#2P0\r")
+    finally:
+        s.driver.close()

@@ -159,10 +159,13 @@ class SerialLink:
         """Drop what is still queued to go out (pyserial's ``reset_output_buffer``: tcflush
         TCOFLUSH on a POSIX port), so what is written next goes out at once; bytes the UART or
         the USB adapter already took still go. Returns how many bytes the port said were
-        queued just before (0: nothing was cut; also where it keeps no count). ``loop://`` is
-        left alone: its buffer is the echo a test reads back. A port that refuses is logged,
-        not raised: the caller (a safe-off) writes all the same."""
-        if not self.is_open or self.loopback:
+        queued just before (0: nothing was cut). A port that keeps no count (:meth:`queued`
+        None: ``loop://``, ``socket://``, ``rfc2217://``) is left alone. A port that refuses is
+        logged, not raised: the caller (a safe-off) writes all the same."""
+        if not self.is_open or not self._counted:
+            # loop://: its buffer is the echo a test reads back. A port that keeps no count
+            # (rfc2217://, socket://) is not flushed either: whether the flush cut a command short
+            # could not be known, and the off would not be sent as after a cut (ESC, repeats)
             return 0
         try:
             n = self.queued() or 0
@@ -264,7 +267,6 @@ class LatestWins:
     def __init__(self, link: SerialLink, stall_s: float | None = None) -> None:
         self.link = link
         self.stall_s = max(BACKLOG_STALL_S, 2 * 512 * 10 / link.baudrate) if stall_s is None else float(stall_s)
-        self.skipped = 0  # ticks skipped, all runs
         self.queued = 0  # what the last check read
         self.frame = 0  # the frame it was for
         self.reset()
@@ -290,7 +292,6 @@ class LatestWins:
                                 f"{self.stall_s * 1000:.0f} ms ({run} tick(s) skipped meanwhile; the adapter does "
                                 "not drain)")
         self._run += 1
-        self.skipped += 1
         return False
 
 
@@ -490,6 +491,22 @@ class Driver:
             return False
         self.link.write(frame)
         return True
+
+    def wait_drained(self, until: float, clock) -> None:
+        """Wait until the bytes queued to go out on a serial link have gone (a clean stop: the
+        ease to neutral reaches the actuators before the safe-off discards what is queued), at
+        most until ``until`` on ``clock`` (the sink's) and that long in real time. Nothing to
+        wait for on CAN or a port that keeps no count; a port that fails to say ends the wait."""
+        if self.backlog is None:
+            return
+        real_end = time.monotonic() + max(0.0, until - clock())
+        while clock() < until and time.monotonic() < real_end:
+            try:
+                if not self.link.queued():
+                    return
+            except DeviceIOError:
+                return
+            time.sleep(0.002)
 
     def _discard_queued(self) -> int:
         """Before a safe-off: drop the commands still queued to go out, so the off reaches the

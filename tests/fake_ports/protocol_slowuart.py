@@ -70,7 +70,10 @@ class Serial(SerialBase):
         if self.is_open and self.dev.close_gate is not None:
             self.dev.close_gate.wait()
         if self.is_open:
-            # a tty closed with output pending: the kernel drops it (after its closing wait)
+            # a tty closed with output pending waits for it to go out (its closing_wait, 30 s on
+            # most adapters), then drops what a stopped line still holds
+            if not self.dev.stuck:
+                self.dev.run_dry()
             self.dev.queue.clear()
         self.is_open = False
 
