@@ -638,9 +638,16 @@ def load_body_model(name_or_path="open") -> BodyModel:
         raise ModelError(f"{path}: {e}") from e
     except (ValueError, TypeError, IndexError, KeyError) as e:  # a malformed file not foreseen
         raise ModelError(f"{path}: not a valid body model ({type(e).__name__}: {e})") from e
-    if str(name_or_path) == "open" and model.gender is None:
+    if model.gender is None and _same_path(path, OPEN_BODY_PATH):  # "open", or its file by its path
         model.gender = OPEN_BODY_GENDER
     return model
+
+
+def _same_path(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
 
 
 def _load_file(path: Path, head: bytes) -> BodyModel:

@@ -505,6 +505,9 @@ def test_the_open_body_is_neutral():
 
     m = load_body_model("open")
     assert m.gender == "neutral"
+    from mocapd.fitting.body_model import OPEN_BODY_PATH
+
+    assert load_body_model(str(OPEN_BODY_PATH)).gender == "neutral"  # (its file by its path: the same body)
     assert json.loads(m.meta["provenance"])["sampling"]["gender"] == ["uniform", 0.0, 1.0]
 
 
