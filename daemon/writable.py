@@ -184,15 +184,19 @@ def _tiff_described(data: bytes, text: bytes) -> bytes:
     entries = [data[first + 2 + 12 * i:first + 14 + 12 * i] for i in range(n)]
     next_ifd = data[first + 2 + 12 * n:first + 6 + 12 * n]
     out = bytearray(data)
-    out += b"\0" * (len(out) % 2)  # (offsets are word aligned)
-    at = len(out)
-    out += text + b"\0" + b"\0" * ((len(text) + 1) % 2)
+    value = text + b"\0"
+    if len(value) <= 4:  # a value of 4 bytes or less is held in the entry itself, not at an offset
+        entry = struct.pack(bo + "HHI", 270, 2, len(value)) + value.ljust(4, b"\0")
+    else:
+        out += b"\0" * (len(out) % 2)  # (offsets are word aligned)
+        entry = struct.pack(bo + "HHII", 270, 2, len(value), len(out))
+        out += value + b"\0" * (len(value) % 2)
 
     def tag(entry: bytes) -> int:
         return struct.unpack(bo + "H", entry[:2])[0]
 
-    entries = sorted([e for e in entries if tag(e) != 270] + [struct.pack(bo + "HHII", 270, 2, len(text) + 1, at)],
-                     key=tag)  # (a directory's entries ascend by tag)
+    entries = sorted([e for e in entries if tag(e) != 270] + [entry], key=tag)  # (entries ascend by tag)
+    out += b"\0" * (len(out) % 2)
     ifd = len(out)
     out += struct.pack(bo + "H", len(entries)) + b"".join(entries) + next_ifd
     if len(out) >= 1 << 32:

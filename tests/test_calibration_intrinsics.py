@@ -250,6 +250,10 @@ def test_image_marks_survive_decoding_and_name_their_writer(tmp_path):
         assert image_marked(marked, "mocapd test"), suffix
         assert not image_marked(marked, "mocapd other") and not image_marked(marked, "mocapd tes"), suffix
         assert not image_marked(unmarked, "mocapd test"), suffix
+    # a TIFF description of 4 bytes or less (NUL included) is held in its tag entry itself
+    tif = tmp_path / "short.tif"
+    tif.write_bytes(mark_image(cv2.imencode(".tif", img)[1].tobytes(), "ab"))
+    assert image_marked(tif, "ab") and np.array_equal(cv2.imread(str(tif)), cv2.imread(str(tmp_path / "u.tif")))
 
 
 def test_cli_intrinsics_refuses_bad_inputs_before_work(tmp_path, capsys):
