@@ -80,7 +80,12 @@ def main(args) -> int:
         else:
             print(describe(person))
         return 0
-    rid = int(reply["requested"]["id"])
+    requested = reply.get("requested")
+    if not isinstance(requested, dict) or "id" not in requested:
+        print(f"mocapd person: the daemon took no {action} request (its reply has no request id: "
+              "a mocapd of another version?)", file=sys.stderr)
+        return 1
+    rid = int(requested["id"])
     end = time.monotonic() + args.wait
     last = (reply.get("person") or {}).get("last")
     while args.wait > 0 and not (last and int(last.get("id", 0)) >= rid) and time.monotonic() < end:

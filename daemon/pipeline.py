@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import logging
 import queue
 import threading
@@ -72,6 +73,9 @@ _CLOCK_JUMPED = object()  # in _CameraWorker._order's list: the camera's next fr
 # someone else meanwhile (a detection costs about a tracked frame: 25 ms of 35 on 1088x1920)
 PERSON_SWITCH_S = 2.0
 PERSON_LOOK_EVERY_S = 0.1
+# request ids, unique in the process: a reload's new pipeline never hands out an id that an
+# earlier one gave (a `mocapd person` waiting on it would take the new request's outcome)
+_PERSON_REQUEST_IDS = itertools.count(1)
 
 
 # ------------------------------------------------------------------ components
@@ -1441,8 +1445,9 @@ class Pipeline:
             raise MocapError(f"person {action}: {why}")
         with self._person_lock:
             self._person_ids += 1
-            self._person_request = (self._person_ids, action)
-            return {"id": self._person_ids, "action": action}
+            rid = next(_PERSON_REQUEST_IDS)
+            self._person_request = (rid, action)
+            return {"id": rid, "action": action}
 
     def _person_take(self, target, ts: int) -> bool:
         """Take the operator's request waiting for this set (the coordinator, in

@@ -166,13 +166,14 @@ def test_next_follows_the_other_person_and_reacquire_returns_to_the_start_rule()
     # one person in every view, the new one as the old, apart from the set where they pick afresh
     assert all(all(r.keypoints[n] is not None for n in NAMES) for r in res[11:26] + res[27:])
     assert {n for n in NAMES if res[26].keypoints[n] is None} == {"cam0", "cam1"}
-    assert world.replies == {10: {"id": 1, "action": "next"}, 25: {"id": 2, "action": "reacquire"}}
+    first = world.replies[10]["id"]  # (ids are unique in the process: a reload's pipeline goes on from them)
+    assert world.replies == {10: {"id": first, "action": "next"}, 25: {"id": first + 1, "action": "reacquire"}}
     asked = {(c, s, what) for c, s, what in world.asks if s in (11, 26)}
     assert asked == {(c, 11, "elsewhere") for c in NAMES} | {(c, 26, "restart") for c in NAMES}
     p = st["person"]
     assert p["check"] and p["switches"] == 1 and p["requests"] == 2 and p["pending"] is None
     assert p["followed"] == pytest.approx(A[HIP], abs=0.05) and p["views"] == NAMES
-    assert p["last"]["id"] == 2 and p["last"]["result"] == "reacquired"
+    assert p["last"]["id"] == first + 1 and p["last"]["result"] == "reacquired"
     assert "another person than before" in p["last"]["message"]
     assert st["other_person"] == {"cam0": 2, "cam1": 2}  # set 0 and set 26
     assert st["jumps"] == 0
@@ -244,7 +245,10 @@ def test_a_request_the_pipeline_cannot_take_is_refused_naming_why():
     pipe = Pipeline(config(4, calibrated=True), comp)
     with pytest.raises(MocapError, match=r"unknown action 'sideways' \(one of: next, reacquire\)"):
         pipe.request_person("sideways")
-    assert pipe.request_person("next") == {"id": 1, "action": "next"}
+    r = pipe.request_person("next")
+    assert r["action"] == "next" and pipe.request_person("reacquire") == {"id": r["id"] + 1, "action": "reacquire"}
+    # a new pipeline (a reload's) never hands out an id an earlier one gave
+    assert Pipeline(config(4, calibrated=True), comp).request_person("next")["id"] > r["id"] + 1
     comp = make_components(FakeRig(), [FakeSink()], FakeFitter())
     comp.association = association
     one = Pipeline(config(1), comp)
@@ -384,3 +388,13 @@ def test_mocapd_person_says_no_daemon_and_a_refusal_as_mocapd_estop_does(served,
     assert "--wait -1.0: seconds, 0 or more" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # one action at a time (argparse)
         cli_main(["person", "--next", "--reacquire"])
+
+
+def test_mocapd_person_says_a_reply_without_a_request_id_instead_of_a_traceback(monkeypatch, capsys):
+    """A reply that took no request (a daemon of another version): said, exit 1 (a KeyError before)."""
+    from mocapd.daemon import cli_person
+    from mocapd.daemon.cli import main as cli_main
+
+    monkeypatch.setattr(cli_person, "send_command", lambda cmd, sock=None, **kw: {"ok": True, "estop": False})
+    assert cli_main(["person", "--next"]) == 1
+    assert "mocapd person: the daemon took no next request (its reply has no request id" in capsys.readouterr().err
