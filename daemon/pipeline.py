@@ -1593,14 +1593,12 @@ class Pipeline:
         trace = Trace(trace.capture_ns, trace.read_ns, trace.live_clock,
                       {"perception": max(v.trace.stages_ms.get("perception", 0.0) for v in present.values())},
                       min(v.trace.pick_ns for v in present.values()), max(v.trace.epoch for v in present.values()))
-        if trace.epoch > self._fusion_epoch:  # a camera's clock jumped: nothing here holds its old time
-            self._fusion_epoch = trace.epoch
-            self._lose_track(self._kp_tracking)  # the keypoint filter restarts
-            if self._jump_gate is not None:
-                self._jump_gate.reset()
-            self._swap_prior = None
-        if person > self._fusion_person:  # the rig follows another person (request_person): a new body
-            self._fusion_person = person
+        # a camera's clock jumped (nothing here holds its old time), or the rig follows another
+        # person (request_person: a new body, not a jump of the old one): the keypoint filter,
+        # the jump gate and the swap prior restart
+        if trace.epoch > self._fusion_epoch or person > self._fusion_person:
+            self._fusion_epoch, self._fusion_person = max(trace.epoch, self._fusion_epoch), max(person,
+                                                                                                 self._fusion_person)
             self._lose_track(self._kp_tracking)
             if self._jump_gate is not None:
                 self._jump_gate.reset()

@@ -61,6 +61,11 @@ SAME_PERSON_FRAC = 0.25
 DUPLICATE_FRAC = 0.08
 
 
+def _most_likely(dets: list[Detection]) -> Detection | None:
+    """The start rule: the most confident, larger person (a bystander in the back is smaller)."""
+    return max(dets, key=lambda d: d.score * d.roi.size) if dets else None
+
+
 class PersonKeypointDetector:
     """Frame → :class:`Keypoints2p5D` for one followed person (``None`` = nobody).
 
@@ -163,9 +168,7 @@ class PersonKeypointDetector:
             nearest = int(np.argmin(dist))
             dets = [d for i, d in enumerate(dets)
                     if not (dist[i] <= DUPLICATE_FRAC or (i == nearest and dist[i] <= SAME_PERSON_FRAC))]
-        if not dets:
-            return None
-        return max(dets, key=lambda d: d.score * d.roi.size)
+        return _most_likely(dets)
 
     # ------------------------------------------------------------------ steps
     def _pick(self, dets: list[Detection], img_wh) -> Detection | None:
@@ -175,8 +178,7 @@ class PersonKeypointDetector:
         if not dets:
             return None
         if self.last_center is None or self.missed >= self.reacquire_frames:
-            # start: the most confident, larger person (a bystander in the back is smaller)
-            return max(dets, key=lambda d: d.score * d.roi.size)
+            return _most_likely(dets)
         ref = self.last_size or max(img_wh)
         dist = {id(d): np.hypot(*(d.roi.center - self.last_center)) / ref for d in dets}
         near = [d for d in dets if dist[id(d)] <= self.max_jump]

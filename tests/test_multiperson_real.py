@@ -157,8 +157,9 @@ def test_next_switches_the_rig_to_the_woman_and_reacquire_returns_to_the_man(swi
     and the tie goes to the man again, in all four views from set 20."""
     run, own, cams, replies = switch_run
     res = run.results
-    assert len(res) == N and replies == {NEXT_AT: {"id": 1, "action": "next"},
-                                         REACQUIRE_AT: {"id": 2, "action": "reacquire"}}
+    first = replies[NEXT_AT]["id"]  # (request ids are unique in the process)
+    assert len(res) == N and replies == {NEXT_AT: {"id": first, "action": "next"},
+                                         REACQUIRE_AT: {"id": first + 1, "action": "reacquire"}}
     pel = np.array([r.kp3d.xyz_m[19] for r in res])
     man = pel[3:NEXT_AT + 1].mean(0)
     woman = pel[NEXT_AT + 2:REACQUIRE_AT + 1].mean(0)
