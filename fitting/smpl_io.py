@@ -353,12 +353,9 @@ def smpl_arrays_to_model(d: dict, name: str = "smpl", source=None) -> BodyModel:
                     "no" if pd is None else "all-zero")  # fmt: skip
     faces = _dense(d.get("f", d.get("faces")), np.int64, "f", who)
     meta = {}
-    try:
-        g = d.get("gender")
-    except ModelError:  # an unreadable member that only names the gender: left out
-        g = None
-    if g is not None:
-        meta["provenance"] = f"user SMPL file, gender={g.item() if hasattr(g, 'item') else g}"
+    gender = smpl_gender(d, source)
+    if gender is not None:
+        meta["provenance"] = f"user SMPL file, gender={gender}"
     return BodyModel(
         v_template=v,
         shapedirs=sd,
@@ -370,5 +367,5 @@ def smpl_arrays_to_model(d: dict, name: str = "smpl", source=None) -> BodyModel:
         posedirs=pd,
         name=name,
         meta=meta,
-        gender=smpl_gender(d, source),
+        gender=gender,
     )
