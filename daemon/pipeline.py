@@ -1468,7 +1468,11 @@ class Pipeline:
                 log.info("person: request %d dropped for request %d (%s)", old["id"], rid, action)
         self._person_switch = self._person_reacquire = None
         deadline = ts + int(PERSON_SWITCH_S * 1e9)
-        was = None if target is None else np.asarray(target[1], np.float64)
+        # the person followed; for "next", else the last one followed, however long ago it was
+        # seen (a slow rig's sets can be further apart than lost_after_s: "nobody is followed"
+        # while `mocapd person` had just said whom)
+        last = target if target is not None or action == "reacquire" else self._rig_person
+        was = None if last is None else np.asarray(last[1], np.float64)
         if action == "reacquire":
             self._person_reacquire = {"id": rid, "was": was, "ts": ts, "deadline_ns": deadline}
             log.info("person reacquire (request %d): every view picks its person afresh", rid)

@@ -239,6 +239,39 @@ def test_a_next_in_progress_ends_when_the_sets_clock_goes_back():
     assert p["followed"] == pytest.approx(A[HIP], abs=0.01)
 
 
+def test_next_after_a_gap_longer_than_lost_after_s_avoids_the_person_last_followed():
+    """A slow rig's sets can come further apart than filter.lost_after_s: the person was no
+    longer "followed" at the set that took the request, and "next" said "nobody is followed"
+    while `mocapd person` had just named them. It now avoids the person last followed."""
+    from mocapd.daemon.pipeline import _View
+    from mocapd.drivers.frame import Frame
+
+    world = World([A, B], dict.fromkeys(NAMES, 0))
+    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
+    comp.make_detector, comp.association = world.make_detector, association
+    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
+    for w in pipe.workers.values():
+        w.prepare()
+
+    def check(ts, seq):
+        views = {}
+        for n in NAMES:
+            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq)
+            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
+        return pipe._check_person(views)
+
+    t0 = 10_000_000_000
+    check(t0, 0)
+    assert pipe.stats()["person"]["followed"] == pytest.approx(A[HIP], abs=0.01)
+    pipe.request_person("next")
+    t1 = t0 + int((pipe.cfg.filter.lost_after_s + 0.2) * 1e9)
+    check(t1, 1)  # the request's set: A last seen longer ago than lost_after_s
+    assert pipe.stats()["person"]["pending"] == "next"
+    check(t1 + 20_000_000, 2)  # the views looked elsewhere: B
+    p = pipe.stats()["person"]
+    assert p["last"]["result"] == "switched" and p["followed"] == pytest.approx(B[HIP], abs=0.01)
+
+
 def test_a_request_the_pipeline_cannot_take_is_refused_naming_why():
     comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), rig())
     comp.association = association
