@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import sys
 
-from mocapd.daemon.config import NO_CAMERAS, load_config
+from mocapd.daemon.config import NO_CAMERAS, free_running_files, load_config
 from mocapd.daemon.errors import ConfigError, format_problem
 
 
@@ -25,7 +25,7 @@ def main(args) -> int:
     for f in args.file:
         try:
             # as mocapd run loads it (cameras needed too), or as replay -c does (--replay)
-            load_config(f, check_files=True, own_cameras=not replay)
+            cfg = load_config(f, check_files=True, own_cameras=not replay)
         except ConfigError as e:
             bad += 1
             for prob in e.problems or []:
@@ -37,4 +37,8 @@ def main(args) -> int:
                 print(str(e), file=sys.stderr)
             continue
         print(f"{f}: ok (for mocapd replay -c)" if replay else f"{f}: ok")
+        if not replay and (free := free_running_files(cfg)):  # valid, but not what a live rig wants
+            print(f"{f}: note: camera(s) {', '.join(free)} play their files as fast as they decode (realtime = "
+                  "false) beside other cameras: in mocapd run their frames drift apart and rarely form a frame "
+                  "set (realtime = true plays them in step; mocapd replay takes every frame)", file=sys.stderr)
     return 1 if bad else 0

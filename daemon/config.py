@@ -1182,3 +1182,11 @@ def load_config(path: str | Path | None = None, *, check_files: bool = False, ow
             f"{p}: not valid TOML", [(str(p), int(m.group(1)) if m else None, "", str(e))]
         ) from e
     return validate_dict(data, str(p), text, check_files=check_files, user_keys=True, own_cameras=own_cameras)
+
+
+def free_running_files(cfg: Config) -> list[str]:
+    """The cameras of a rig of several that play a file as fast as they decode it (``realtime
+    = false``): in the live daemon each runs at its own pace, and frames of one moment seldom
+    meet (``mocapd replay`` paces them together; realtime files play in step)."""
+    files = [c.name for c in cfg.cameras if c.kind in ("video", "images", "mcap") and not c.realtime]
+    return files if len(cfg.cameras) > 1 else []

@@ -626,6 +626,25 @@ def test_check_config_replay_takes_a_config_without_cameras(tmp_path, capsys):
     assert "filter.enabld: unknown key" in capsys.readouterr().err
 
 
+def test_check_config_notes_files_that_run_at_their_own_pace_beside_other_cameras(tmp_path, capsys):
+    """Four video cameras with realtime = false in `mocapd run`: each decoded as fast as it could,
+    their frames drifted apart (1725 incomplete sets in a minute, most poses from two views),
+    with no word. check-config and the daemon's start say so; one such camera alone is fine, as
+    is `--replay` (replay paces its inputs itself)."""
+    for n in ("a", "b"):  # (only the file's existence and size are checked at config)
+        (tmp_path / f"{n}.mp4").write_bytes(b"\0\0\0\x18ftypmp42")
+    cams = "".join(f'[[cameras]]\nname = "{n}"\nkind = "video"\npath = "{n}.mp4"\nrealtime = {rt}\n'
+                   for n, rt in (("a", "false"), ("b", "true")))
+    p = write(tmp_path, cams, "two.toml")
+    assert cli_main(["check-config", str(p)]) == 0
+    out = capsys.readouterr()
+    assert out.out.strip().endswith("two.toml: ok")
+    assert "note: camera(s) a play their files as fast as they decode (realtime = false)" in out.err
+    assert cli_main(["check-config", "--replay", str(p)]) == 0 and "note:" not in capsys.readouterr().err
+    one = write(tmp_path, '[[cameras]]\nname = "a"\nkind = "video"\npath = "a.mp4"\nrealtime = false\n', "one.toml")
+    assert cli_main(["check-config", str(one)]) == 0 and "note:" not in capsys.readouterr().err
+
+
 def test_preview_origins_must_be_origins(tmp_path):
     """An origin without its scheme (or with a path) never matches a browser's Origin: the
     page got a silent 403 (review). Refused at config; upper case and a slash are normalised."""
@@ -759,3 +778,22 @@ def test_a_camera_name_its_recording_could_not_be_replayed_under_is_refused(tmp_
         load_config(p)
     assert any(prob[1] == 2 and prob[2] == "cameras[0].name" for prob in e.value.problems)
     assert "/<name>/image" in str(e.value)
+
+
+@pytest.mark.parametrize("lossless", [False, True])
+def test_the_daemon_warns_of_files_at_their_own_pace_beside_other_cameras(caplog, lossless):
+    """The same at the daemon's start (the live pipeline); a lossless replay paces its inputs
+    itself and says nothing."""
+    from mocapd.daemon.config import validate_dict
+    from mocapd.daemon.pipeline import Pipeline
+    from tests.daemon_fakes import FakeRig, make_components
+
+    cfg = validate_dict({"cameras": [{"name": "a", "kind": "video", "path": "a.mp4", "realtime": False},
+                                     {"name": "b", "kind": "fake"}],
+                         "metrics": {"enabled": False}, "preview": {"enabled": False}}, "<test>")
+    pipe = Pipeline(cfg, make_components(FakeRig(fps=50, n_frames=3)), lossless=lossless)
+    with caplog.at_level("WARNING", logger="mocapd.daemon.pipeline"):
+        pipe.start()
+        pipe.stop(2)
+    said = [r.getMessage() for r in caplog.records if "play their files as fast as they decode" in r.getMessage()]
+    assert len(said) == (0 if lossless else 1) and (lossless or said[0].startswith("camera(s) a play"))
