@@ -866,9 +866,12 @@ class Pipeline:
         self._person_last: dict | None = None
         self._person_switches = 0
         self._person_set_ns: int | None = None  # the time of the last set checked
-        # bumped when the rig follows another person by request: the fusion's and the fit's
-        # tracking restart on it (a new body, not a jump of the old one)
+        # bumped when the rig follows another person by request, or a looping file starts again
+        # (_note_loop): the fusion's and the fit's tracking restart on it (a new body, not a jump)
         self._person_epoch = 0
+        # looping file sources: the last pass seen, and the restarts it caused (_note_loop)
+        self._loop_pass = 0
+        self.loop_restarts = 0
         self._fusion_person = 0
         self._fit_person = 0
         # the rig as calibrated, never changed by the frames: a frame of another size gets a
@@ -1287,6 +1290,7 @@ class Pipeline:
                 if views and not self._abort.is_set():
                     # configured camera order, whatever order the answers came in
                     views = {n: views[n] for n in self.workers if n in views}
+                    self._note_loop(views)
                     try:  # before the next set's frames go to the cameras: they follow its decision
                         views = self._check_person(views)
                     except Exception as e:  # a stage fault never ends the daemon: the set goes on as it is
@@ -1415,6 +1419,25 @@ class Pipeline:
                     restart()
             self._rig_person, self._rig_views = None, ()
         return out
+
+    def _note_loop(self, views: dict[str, _View]) -> None:
+        """A looping file source that started its file again (``loop_pass`` in its frames'
+        meta, the first frame of a pass that got here): the body is wherever the file's first
+        frames have it, not where the last ones left it, so the fusion's and the fit's tracking
+        restart there (as for another person: ``_person_epoch``), and the person check chooses
+        afresh. Before, every wrap of a looped clip was a teleport: its keypoints were held out
+        by the jump gate for frames and the filters slid the body across."""
+        passes = [p for v in views.values() if v.frame.meta and (p := v.frame.meta.get("loop_pass")) is not None]
+        # (the sources of one rig wrap together: a camera whose first frames of the pass were
+        # skipped, late, shows it a set later, and that is the same restart)
+        if passes and max(passes) > self._loop_pass:
+            self._loop_pass = max(passes)
+            self._person_epoch += 1
+            self._rig_person, self._rig_views = None, ()
+            self.loop_restarts += 1
+            log.log(logging.INFO if self.loop_restarts == 1 else logging.DEBUG,
+                    "the file sources started again (pass %d): tracking restarts there, not a jump of the body "
+                    "(every pass from now on, logged at debug)", self._loop_pass + 1)  # fmt: skip
 
     @staticmethod
     def _look_elsewhere(det, assoc, cam, body, v: _View) -> None:
@@ -2031,6 +2054,7 @@ class Pipeline:
             "other_person": dict(self._other_person),
             # several people in view: whom the rig follows, the operator's requests (request_person)
             "person": self._person_stats(),
+            "loop_restarts": self.loop_restarts,  # looping file sources that started again (_note_loop)
             # 3D keypoints held out of their frame by the jump gate (filter.max_jump_m)
             "jumps": self._jumps,
             # frame sets fused, by number of views in them (of len(cameras))

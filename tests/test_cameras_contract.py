@@ -203,6 +203,7 @@ def test_fast_mode_and_loop(tmp_path):
         assert time.monotonic() - t0 < 2.0                        # as fast as possible
         assert all(f is not None for f in frames) and not cam.at_end
         assert [f.meta["index"] for f in frames[10:14]] == [10, 11, 0, 1]
+        assert [f.meta["loop_pass"] for f in frames[10:14]] == [0, 0, 1, 1]  # (the pipeline restarts tracking)
         gaps = np.diff([f.timestamp_ns for f in frames]) / 1e6
         assert np.allclose(gaps, 40.0, atol=0.01)                 # timeline keeps running over the loop
 

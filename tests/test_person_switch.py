@@ -431,3 +431,31 @@ def test_mocapd_person_says_a_reply_without_a_request_id_instead_of_a_traceback(
     monkeypatch.setattr(cli_person, "send_command", lambda cmd, sock=None, **kw: {"ok": True, "estop": False})
     assert cli_main(["person", "--next"]) == 1
     assert "mocapd person: the daemon took no next request (its reply has no request id" in capsys.readouterr().err
+
+
+def test_a_looped_file_starting_again_restarts_the_tracking_once_and_the_person_check():
+    """A looped clip's wrap is a cut, not a move: the body is where the file's first frames
+    have it. Live, each wrap of a 100-frame clip had its keypoints held out by the jump gate
+    (548 in 50 s on two views, tracking 95 %; after: 9-18, 100 %). The sources wrap together; a
+    camera whose first frames of the pass came late shows it a set later: one restart."""
+    from mocapd.daemon.pipeline import _View
+    from mocapd.drivers.frame import Frame
+
+    world = World([A], dict.fromkeys(NAMES, 0))
+    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
+    comp.make_detector, comp.association = world.make_detector, association
+    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
+
+    def views(ts, passes):
+        return {n: _View(Frame(n, np.zeros((4, 4, 3), np.uint8), ts, 0, meta={"loop_pass": p}), None, None)
+                for n, p in zip(NAMES, passes, strict=True)}
+
+    pipe._rig_person = (0, A[HIP], A)
+    pipe._note_loop(views(1, [0, 0, 0, 0]))
+    assert pipe._person_epoch == 0 and pipe._rig_person is not None
+    pipe._note_loop(views(2, [1, 0, 1, 1]))  # cam1's first frame of the new pass came late
+    assert pipe._person_epoch == 1 and pipe._rig_person is None and pipe.stats()["loop_restarts"] == 1
+    pipe._note_loop(views(3, [1, 1, 1, 1]))
+    assert pipe._person_epoch == 1
+    pipe._note_loop(views(4, [2, 2, 2, 2]))
+    assert pipe._person_epoch == 2 and pipe.stats()["loop_restarts"] == 2

@@ -261,6 +261,8 @@ class _TimelineSource(CameraSource):
                 self._timeline = SHARED
                 self._t0 = SHARED.join(self, pts)
             meta = {**meta, "pts_ns": pts}
+            if self.cfg.loop:  # which pass of the file: the pipeline restarts its tracking at a new one
+                meta["loop_pass"] = self.loops
             self._pending = RawFrame(img, self._t0 + pts, None, None, meta)
         raw = self._pending
         if self.cfg.realtime:
