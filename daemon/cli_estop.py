@@ -13,8 +13,7 @@ from __future__ import annotations
 import json
 import sys
 
-from mocapd.daemon.control import SERVICE_SOCKET, send_command, socket_path
-from mocapd.daemon.errors import DeviceNotAvailable
+from mocapd.daemon.control import SERVICE_SOCKET, ask_daemon, socket_path
 
 
 def add_arguments(p) -> None:
@@ -29,13 +28,8 @@ def add_arguments(p) -> None:
 
 def main(args) -> int:
     cmd = "clear" if args.clear else "status" if args.status else "estop"
-    try:
-        reply = send_command(cmd, args.socket)
-    except DeviceNotAvailable as e:
-        print(f"mocapd estop: {e}", file=sys.stderr)
-        return 1
-    if not reply.get("ok"):
-        print(f"mocapd estop: daemon refused: {reply.get('error')}", file=sys.stderr)
+    reply = ask_daemon("estop", cmd, args.socket)
+    if reply is None:
         return 1
     if args.json:
         print(json.dumps(reply, indent=2))

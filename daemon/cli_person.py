@@ -20,7 +20,7 @@ import json
 import sys
 import time
 
-from mocapd.daemon.control import SERVICE_SOCKET, send_command, socket_path
+from mocapd.daemon.control import SERVICE_SOCKET, ask_daemon, send_command, socket_path
 from mocapd.daemon.errors import ConfigError, DeviceNotAvailable
 
 POLL_S = 0.1  # how often the outcome is asked for while waiting
@@ -63,13 +63,9 @@ def main(args) -> int:
     action = "next" if args.next else "reacquire" if args.reacquire else None
     if not args.wait >= 0:  # (NaN too)
         raise ConfigError(f"--wait {args.wait}: seconds, 0 or more")
-    try:
-        reply = send_command("person", args.socket, action=action) if action else send_command("status", args.socket)
-    except DeviceNotAvailable as e:
-        print(f"mocapd person: {e}", file=sys.stderr)
-        return 1
-    if not reply.get("ok"):
-        print(f"mocapd person: daemon refused: {reply.get('error')}", file=sys.stderr)
+    reply = ask_daemon("person", "person", args.socket, action=action) if action else \
+        ask_daemon("person", "status", args.socket)
+    if reply is None:
         return 1
     if action is None:
         person = reply.get("person")

@@ -457,6 +457,23 @@ def install_estop_signal(fanout, signum: int = signal.SIGUSR1) -> Callable[[], N
     return lambda: signal.signal(signum, old)
 
 
+def ask_daemon(verb: str, cmd: str, path: str | Path | None = None, **fields) -> dict | None:
+    """:func:`send_command` for a CLI verb: the daemon's reply when it took the command, else
+    None with what went wrong on stderr as ``mocapd <verb>: ...`` (no daemon there, or its
+    refusal)."""
+    import sys
+
+    try:
+        reply = send_command(cmd, path, **fields)
+    except DeviceNotAvailable as e:
+        print(f"mocapd {verb}: {e}", file=sys.stderr)
+        return None
+    if not reply.get("ok"):
+        print(f"mocapd {verb}: daemon refused: {reply.get('error')}", file=sys.stderr)
+        return None
+    return reply
+
+
 def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0, **fields) -> dict:
     """Send one command (and its ``fields``: ``action=`` for ``person``) to a running daemon;
     raises DeviceNotAvailable when none listens,

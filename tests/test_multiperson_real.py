@@ -21,16 +21,18 @@ VIEWS = ("cam01", "cam02", "cam03", "cam04")
 N = 30
 
 
-@pytest.fixture(scope="module")
-def multi_run(pose2sim_multiperson):
+def _replay(folder, before_frame=None, preview=None):
+    """The N frames of the four views replayed losslessly with the shipped model: (run, what
+    each camera's perception followed (per camera, per frame), the calibration).
+    ``before_frame(camera, t)`` is called as each camera perceives its frame t."""
     from mocapd.calibration.formats import import_qca
     from mocapd.daemon.config import load_config, validate_dict
     from mocapd.daemon.pipeline import default_components
     from mocapd.daemon.replay import replay_config, run_replay
 
-    cams = import_qca(pose2sim_multiperson / "calibration" / "Calib.qca.txt")
+    cams = import_qca(folder / "calibration" / "Calib.qca.txt")
     comp = default_components()
-    own: dict[str, list] = {v: [] for v in VIEWS}  # what each camera's perception followed
+    own: dict[str, list] = {v: [] for v in VIEWS}
     make = comp.make_detector
 
     def make_detector(mcfg, with_mask=False):
@@ -38,6 +40,8 @@ def multi_run(pose2sim_multiperson):
         process = det.process
 
         def recorded(frame):
+            if before_frame is not None:
+                before_frame(frame.camera, len(own[frame.camera]))
             kp = process(frame)
             own[frame.camera].append(kp)
             return kp
@@ -48,10 +52,15 @@ def multi_run(pose2sim_multiperson):
     comp = dataclasses.replace(comp, make_detector=make_detector)
     base = load_config(None).model_dump(exclude={"source"})
     base["model"] = {**base["model"], "warmup_runs": 0}
-    cfg = replay_config([pose2sim_multiperson / "videos" / f"{v}.mp4" for v in VIEWS],
+    cfg = replay_config([folder / "videos" / f"{v}.mp4" for v in VIEWS],
                         validate_dict(base, "<test>", check_files=False), outputs=False)
-    run = run_replay(cfg, fast=True, calibration=cams, max_frames=N, components=comp)
+    run = run_replay(cfg, fast=True, calibration=cams, max_frames=N, components=comp, preview=preview)
     return run, own, cams
+
+
+@pytest.fixture(scope="module")
+def multi_run(pose2sim_multiperson):
+    return _replay(pose2sim_multiperson)
 
 
 def test_every_view_follows_the_person_the_rig_follows(multi_run):
@@ -98,45 +107,17 @@ NEXT_AT, REACQUIRE_AT = 8, 18
 def switch_run(pose2sim_multiperson):
     """The same 30 frames, the operator asking ``next`` at set 8 and ``reacquire`` at set 18
     (made while cam01 perceives that frame, so the pipeline takes each at that set)."""
-    from mocapd.calibration.formats import import_qca
-    from mocapd.daemon.config import load_config, validate_dict
-    from mocapd.daemon.pipeline import default_components
-    from mocapd.daemon.replay import replay_config, run_replay
-
-    cams = import_qca(pose2sim_multiperson / "calibration" / "Calib.qca.txt")
-    comp = default_components()
-    own: dict[str, list] = {v: [] for v in VIEWS}
-    replies = {}
-    held = []
+    replies, held = {}, []
 
     class Hold:  # run_replay hands its "preview" the pipeline: the requests go to it
         def watch(self, pipe):
             held.append(pipe)
 
-    make = comp.make_detector
+    def ask(camera, t):
+        if camera == "cam01" and t in (NEXT_AT, REACQUIRE_AT):
+            replies[t] = held[0].request_person("next" if t == NEXT_AT else "reacquire")
 
-    def make_detector(mcfg, with_mask=False):
-        det = make(mcfg, with_mask=with_mask)
-        process = det.process
-
-        def recorded(frame):
-            t = len(own[frame.camera])
-            if frame.camera == "cam01" and t in (NEXT_AT, REACQUIRE_AT):
-                replies[t] = held[0].request_person("next" if t == NEXT_AT else "reacquire")
-            kp = process(frame)
-            own[frame.camera].append(kp)
-            return kp
-
-        det.process = recorded
-        return det
-
-    comp = dataclasses.replace(comp, make_detector=make_detector)
-    base = load_config(None).model_dump(exclude={"source"})
-    base["model"] = {**base["model"], "warmup_runs": 0}
-    cfg = replay_config([pose2sim_multiperson / "videos" / f"{v}.mp4" for v in VIEWS],
-                        validate_dict(base, "<test>", check_files=False), outputs=False)
-    run = run_replay(cfg, fast=True, calibration=cams, max_frames=N, components=comp, preview=Hold())
-    return run, own, cams, replies
+    return (*_replay(pose2sim_multiperson, ask, Hold()), replies)
 
 
 def _view_errors(r, own, cams, t):

@@ -425,10 +425,10 @@ def test_mocapd_person_says_no_daemon_and_a_refusal_as_mocapd_estop_does(served,
 
 def test_mocapd_person_says_a_reply_without_a_request_id_instead_of_a_traceback(monkeypatch, capsys):
     """A reply that took no request (a daemon of another version): said, exit 1 (a KeyError before)."""
-    from mocapd.daemon import cli_person
+    from mocapd.daemon import control
     from mocapd.daemon.cli import main as cli_main
 
-    monkeypatch.setattr(cli_person, "send_command", lambda cmd, sock=None, **kw: {"ok": True, "estop": False})
+    monkeypatch.setattr(control, "send_command", lambda cmd, sock=None, **kw: {"ok": True, "estop": False})
     assert cli_main(["person", "--next"]) == 1
     assert "mocapd person: the daemon took no next request (its reply has no request id" in capsys.readouterr().err
 
