@@ -107,7 +107,11 @@ class RigConfig(Section):
     """The camera rig as a whole."""
 
     calibration: str | None = Field(None, description="anipose/Pose2Sim calibration TOML; none = per-camera FOV")
-    sync_tolerance_ms: float = Field(8.0, gt=0, description="frames within this of each other form one set")
+    sync_tolerance_ms: float | None = Field(
+        None, gt=0, description="frames within this of each other form one set (default: half the slowest "
+        "camera's frame interval as its frames come, its fps until then, at most 33.4 ms: each set pairs every "
+        "camera's nearest frame, whatever the phases of free-running cameras; a fixed 8 ms had paired two 30 fps "
+        "webcams only when their phases were within 8 ms. Give a value for hardware-synchronised cameras)")
     max_set_wait_ms: float = Field(40.0, gt=0, description="wait this long for the other views, then emit with gaps")
     full_parallax_deg: float = Field(15.0, ge=0, lt=180, description="a triangulated keypoint whose views meet at less parallax than this gets a lower confidence, in proportion to its depth information (cameras side by side, a far point, two cameras facing each other)")
     min_parallax_deg: float = Field(3.0, ge=0, lt=180, description="at or below this parallax a keypoint is not triangulated (its depth is undetermined); 0 and 0 turn the check off")
@@ -545,6 +549,14 @@ class Config(Section):
 
     # set by load_config: where the file was (relative paths resolve against it)
     source: Annotated[str | None, Field(exclude=True)] = None
+
+    def sync_tolerance_ms(self) -> float:
+        """The frame grouping's tolerance: ``[rig] sync_tolerance_ms``, else half the frame
+        period of the slowest camera by its ``fps`` (8.3 ms at 60 fps, 16.7 ms at 30), where the
+        adaptive grouping starts (:class:`~mocapd.drivers.cameras.grouping.FrameGrouper`)."""
+        if self.rig.sync_tolerance_ms is not None:
+            return float(self.rig.sync_tolerance_ms)
+        return 500.0 / min((c.fps for c in self.cameras), default=60.0)
 
     def outputs_dir(self) -> Path:
         """The folder relative ``[[outputs]]`` paths (file sinks, DBC files) are taken from:

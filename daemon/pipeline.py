@@ -1032,7 +1032,7 @@ class Pipeline:
         self._body = getattr(self.fitter, "body", None)
         self._grouper = None
         if len(self.workers) > 1 and self.comp.make_grouper is not None:
-            args = (list(self.workers), c.rig.sync_tolerance_ms, c.rig.max_set_wait_ms)
+            args = (list(self.workers), c.sync_tolerance_ms(), c.rig.max_set_wait_ms)
             try:  # lossless: nothing may fall out of the grouper (the skew gate bounds it)
                 self._grouper = self.comp.make_grouper(
                     *args, max_pending=100_000 if self.lossless else 32) if self.data_time else None
@@ -1040,6 +1040,8 @@ class Pipeline:
                 self._grouper = None
             if self._grouper is None:
                 self._grouper = self.comp.make_grouper(*args)
+            if c.rig.sync_tolerance_ms is None and hasattr(self._grouper, "adaptive"):
+                self._grouper.adaptive = True  # (half the slowest camera's frame interval, as they come)
         self._sinks = list(self.comp.build_sinks([o for o in c.outputs if o.enabled], c.outputs_dir()))
         for s in self._sinks:  # replay --fast: the file sinks keep every pose (submit waits)
             s.lossless = self.lossless

@@ -129,3 +129,61 @@ def test_synthetic_rig_groups_into_complete_sets():
     poses = [s.frames[n].meta["gt"]["pose_aa"] for n in ("c0", "c1", "c2")]
     assert np.array_equal(poses[0], poses[1]) and np.array_equal(poses[1], poses[2])
     assert not np.array_equal(s.frames["c0"].image_bgr, s.frames["c1"].image_bgr)
+
+
+def _free_running(g, offset_ms, n=60, period_ms=1000 / 30, second_period_ms=None):
+    """Two free-running cameras, "b" ``offset_ms`` after "a" (each arriving 5 ms after capture):
+    every set the grouper gives, in order."""
+    sets = []
+    pb = period_ms if second_period_ms is None else second_period_ms
+    events = sorted([(k * period_ms, "a", k) for k in range(n)]
+                    + [(offset_ms + k * pb, "b", k) for k in range(int(n * period_ms / pb))])
+    for t, cam, k in events:
+        g.push(fr(cam, t, k), now_ns=int((t + 5) * MS))
+        sets += g.poll(now_ns=int((t + 5) * MS))
+    return sets + g.flush()
+
+
+def test_free_running_cameras_pair_their_nearest_frames_whatever_their_phase():
+    """Two 30 fps webcams without hardware sync have any phase. With the 8 ms tolerance those
+    8-25 ms apart never formed a set (every set one view: no triangulation at all); the
+    adaptive tolerance (half the slowest camera's frame interval) pairs every frame with the
+    other camera's nearest, at most half a period apart."""
+    for offset in (3.0, 12.0, 20.0, 30.0):
+        fixed = _free_running(FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=40), offset)
+        adaptive = _free_running(FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=40, adaptive=True), offset)
+        whole = [s for s in adaptive[5:] if s.complete]
+        assert len(whole) >= len(adaptive[5:]) - 3 and len(whole) >= 50, (offset, len(whole))  # (the ends)
+        assert max(s.spread_ms for s in whole) <= min(offset, 1000 / 30 - offset) + 1e-6
+        if 8 < offset < 1000 / 30 - 8:
+            assert not any(s.complete for s in fixed)  # (what it was)
+
+
+def test_the_adaptive_tolerance_follows_the_slowest_camera_and_stays_bounded():
+    g = FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=40, adaptive=True)
+    _free_running(g, 10.0, period_ms=1000 / 60, second_period_ms=1000 / 15)  # b slowed to 15 fps
+    assert g.tol_ns == int(1e9 / 15) // 2  # half b's interval: 33.3 ms
+    g = FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=40, adaptive=True)
+    _free_running(g, 10.0, period_ms=200.0)  # 5 fps: frames 100 ms apart are not one instant
+    assert g.tol_ns == int(33.4 * MS)
+    g = FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=40)
+    _free_running(g, 10.0, period_ms=200.0)
+    assert g.tol_ns == 8 * MS  # (not adaptive: as configured)
+
+
+def test_the_pipeline_groups_adaptively_unless_the_rig_gives_a_tolerance():
+    import dataclasses
+
+    from mocapd.daemon.pipeline import Pipeline
+    from tests.daemon_fakes import FakeRig, config, make_components
+
+    comp = dataclasses.replace(make_components(FakeRig(fps=50, n_frames=3)), make_grouper=FrameGrouper)
+    for rig, adaptive, tol_ms in (({}, True, 500 / 30), ({"sync_tolerance_ms": 5.0}, False, 5.0)):
+        cfg = config(2, rig=rig)
+        assert cfg.sync_tolerance_ms() == tol_ms  # (the default: half the slowest camera's configured period)
+        pipe = Pipeline(cfg, comp)
+        pipe.start()
+        try:
+            assert pipe._grouper.adaptive is adaptive and pipe._grouper.tol_ns == int(tol_ms * 1e6)
+        finally:
+            pipe.stop(2)

@@ -16,6 +16,11 @@ still groups every frame (each set takes one frame per camera). Each camera keep
 ``max_pending`` frames
 (oldest dropped, counted in ``stats["overflow"]``). ``forget(camera)`` starts that camera
 afresh after its clock jumped.
+
+Free-running cameras (webcams, no hardware sync) have any phase: two 30 fps cameras 12 ms
+apart never met within 8 ms, so every set held one view. With ``adaptive`` the tolerance
+follows the frames: half the slowest camera's median frame interval (8.3 ms at 60 fps, 16.7 ms
+at 30), so each set takes every camera's nearest frame, at most half a period apart.
 """
 
 from __future__ import annotations
@@ -26,6 +31,11 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from mocapd.drivers.frame import Frame
+
+#: the adaptive tolerance's bounds: intervals seen per camera before it follows them, and its
+#: most (half a 15 fps period: frames further apart are not one instant of a moving body)
+ADAPTIVE_MIN_INTERVALS = 3
+ADAPTIVE_MAX_MS = 33.4
 
 
 @dataclass(frozen=True)
@@ -60,11 +70,18 @@ class FrameGrouper:
     """Group frames of ``names`` by timestamp. Thread-safe (push and poll may be
     called from different threads)."""
 
-    def __init__(self, names, tolerance_ms: float = 8.0, max_wait_ms: float = 40.0, max_pending: int = 8):
+    def __init__(self, names, tolerance_ms: float = 8.0, max_wait_ms: float = 40.0, max_pending: int = 8,
+                 adaptive: bool = False):
         self.names = list(dict.fromkeys(names))
         if not self.names:
             raise ValueError("FrameGrouper needs at least one camera name")
         self.tol_ns = int(tolerance_ms * 1e6)
+        # adaptive: the tolerance follows the cameras' frame intervals as they come (half the
+        # slowest camera's median interval, at most ADAPTIVE_MAX_MS), tolerance_ms until each
+        # camera has shown ADAPTIVE_MIN_INTERVALS of them
+        self.adaptive = bool(adaptive)
+        self._last_ts: dict[str, int] = {}
+        self._intervals: dict[str, deque[int]] = {n: deque(maxlen=15) for n in self.names}
         self.wait_ns = int(max_wait_ms * 1e6)
         self._q: dict[str, deque[tuple[Frame, int]]] = {n: deque(maxlen=max_pending) for n in self.names}
         # per camera, the time up to which its frames are decided: its last frame in a set,
@@ -84,6 +101,8 @@ class FrameGrouper:
             if q is None:
                 self.stats["unknown"] += 1
                 return
+            if self.adaptive:
+                self._adapt(frame.camera, frame.timestamp_ns)
             done = self._decided[frame.camera]
             if done is not None and frame.timestamp_ns <= done:
                 self.stats["late"] += 1
@@ -99,6 +118,20 @@ class FrameGrouper:
                 q.extend(items[-q.maxlen:])
             else:
                 q.append((frame, now))
+
+    def _adapt(self, camera: str, ts: int) -> None:
+        """One more frame of ``camera`` at ``ts``: its interval noted, the tolerance made half
+        the slowest camera's median interval (every set then takes each camera's nearest frame
+        however the free-running cameras' phases lie), at most ADAPTIVE_MAX_MS."""
+        last = self._last_ts.get(camera)
+        self._last_ts[camera] = ts
+        if last is None or ts <= last:
+            return
+        self._intervals[camera].append(ts - last)
+        if any(len(d) < ADAPTIVE_MIN_INTERVALS for d in self._intervals.values()):
+            return
+        slowest = max(sorted(d)[len(d) // 2] for d in self._intervals.values())
+        self.tol_ns = min(slowest // 2, int(ADAPTIVE_MAX_MS * 1e6))
 
     def poll(self, now_ns: int | None = None) -> list[FrameSet]:
         """Every set that is ready at ``now_ns`` (host clock; default now), oldest first."""
@@ -149,6 +182,7 @@ class FrameGrouper:
         with self._lock:
             if camera in self._q:
                 self._q[camera].clear()
+            self._last_ts.pop(camera, None)  # (its next interval is not across the jump)
             self._decided = dict.fromkeys(self.names)
 
     def flush(self) -> list[FrameSet]:
