@@ -26,6 +26,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from mocapd.daemon.errors import MocapError
 
+SPREAD_BUCKETS_S = (0.0005, 0.001, 0.002, 0.004, 0.006, 0.008, 0.01, 0.0125, 0.015, 0.0175, 0.02, 0.025, 0.0334)
 LATENCY_BUCKETS_S = (0.001, 0.002, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0, 2.0)
 
 
@@ -98,6 +99,12 @@ class PipelineMetrics:
             "mocapd_e2e_latency_seconds", "capture to handed-to-sinks latency per pose",
             buckets=LATENCY_BUCKETS_S, registry=self.registry,
         )
+        # how far apart the capture times of one multi-view frame set are (free-running cameras:
+        # up to the grouping's tolerance, half a frame interval; synchronised ones: ~0)
+        self.set_spread = Histogram(
+            "mocapd_set_spread_seconds", "spread of the capture times within a frame set of two or more views",
+            buckets=SPREAD_BUCKETS_S, registry=self.registry,
+        )
         self.windows: dict[str, LatencyWindow] = collections.defaultdict(LatencyWindow)
         self.rates: dict[str, RateMeter] = collections.defaultdict(RateMeter)
         self._stats_fn = stats_fn
@@ -112,10 +119,12 @@ class PipelineMetrics:
         ``mocapd_poses_published_total`` and the latency histograms to 0). Call it before this
         pipeline starts: its histograms become ``prev``'s, its counters start from ``prev``'s
         totals (read now: ``prev`` has stopped)."""
-        for mine, theirs in ((self.stage_latency, prev.stage_latency), (self.e2e_latency, prev.e2e_latency)):
+        for mine, theirs in ((self.stage_latency, prev.stage_latency), (self.e2e_latency, prev.e2e_latency),
+                             (self.set_spread, prev.set_spread)):
             self.registry.unregister(mine)
             self.registry.register(theirs)
         self.stage_latency, self.e2e_latency = prev.stage_latency, prev.e2e_latency
+        self.set_spread = prev.set_spread
         self.counter_base = prev.counter_totals()
 
     def counter_totals(self) -> dict[str, dict[tuple, float]]:
@@ -318,6 +327,11 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
         n = sum(v for _, v in m.get("mocapd_e2e_latency_seconds_count", []))
         lines.append(f"{'e2e':<14}{fps.get('publish', 0.0):>8.1f}{_hist_quantile(e2e, 0.5, {}) * 1e3:>10.1f}"
                      f"{_hist_quantile(e2e, 0.99, {}) * 1e3:>10.1f}{int(n):>10d}")
+    spread = m.get("mocapd_set_spread_seconds_bucket", [])
+    n_spread = sum(v for _, v in m.get("mocapd_set_spread_seconds_count", []))
+    if n_spread:
+        lines.append(f"set spread (capture times within a multi-view set): p50 {_hist_quantile(spread, 0.5, {}) * 1e3:.1f}"
+                     f" ms, p99 {_hist_quantile(spread, 0.99, {}) * 1e3:.1f} ms, {int(n_spread)} sets")
     state = next((lb["state"] for lb, v in m.get("mocapd_tracking_state", []) if v == 1.0), "none")
     ratio = next((v for _, v in m.get("mocapd_tracking_ratio", [])), 0.0)
     lines.append(f"tracking: {state} ({ratio * 100:.0f}% of frames)")

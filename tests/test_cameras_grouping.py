@@ -187,3 +187,43 @@ def test_the_pipeline_groups_adaptively_unless_the_rig_gives_a_tolerance():
             assert pipe._grouper.adaptive is adaptive and pipe._grouper.tol_ns == int(tol_ms * 1e6)
         finally:
             pipe.stop(2)
+
+
+def test_the_spread_of_each_multi_view_set_is_measured_and_said_by_mocapd_status():
+    """Free-running cameras meet up to half a frame interval apart: how far apart a rig's sets
+    are is a histogram (``mocapd_set_spread_seconds``, carried over a reload) and a line of
+    `mocapd status`, so an operator sees whether the cameras need hardware sync."""
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    def table(reg):
+        return format_status(parse_exposition(generate_latest(reg).decode()))
+
+    assert "set spread" not in table(PipelineMetrics(lambda: {}).registry)
+    m1 = PipelineMetrics(lambda: {})
+    for ms in (3.0, 3.0, 12.0):
+        m1.set_spread.observe(ms / 1e3)
+    m2 = PipelineMetrics(lambda: {})
+    m2.carry_over(m1)
+    m2.set_spread.observe(0.003)
+    line = next(ln for ln in table(m2.registry).splitlines() if ln.startswith("set spread"))
+    assert line.endswith(", 4 sets") and "p50 3." in line, line
+
+
+def test_the_pipeline_measures_the_spread_of_its_multi_view_sets():
+    import dataclasses
+
+    from mocapd.daemon.pipeline import Pipeline
+    from tests.daemon_fakes import FakeRig, config, make_components
+
+    comp = dataclasses.replace(make_components(FakeRig(fps=50, n_frames=6, file_time=True)), make_grouper=FrameGrouper)
+    pipe = Pipeline(config(2), comp, lossless=True)
+    pipe.start()
+    try:
+        assert pipe.wait_done(20)
+    finally:
+        pipe.stop(2)
+    h = pipe.metrics.set_spread.collect()[0].samples
+    count = next(s.value for s in h if s.name.endswith("_count"))
+    assert count == pipe.stats()["set_views"].get(2, 0) > 0
