@@ -1261,7 +1261,8 @@ class Pipeline:
             if views:
                 out.append(views)
                 if len(views) > 1:  # how well the rig's frames meet (free-running cameras: up to the tolerance)
-                    self.metrics.set_spread.observe(fs.spread_ms / 1e3)
+                    ts = [f.timestamp_ns for f, _ in views.values()]
+                    self.metrics.set_spread.observe((max(ts) - min(ts)) * 1e-9)
         if pending and out:  # forget frames the grouper dropped (well older than the newest set)
             newest = max(f.timestamp_ns for st in out for f, _ in st.values())
             for k in [k for k, (f, _) in pending.items() if f.timestamp_ns < newest - 2_000_000_000]:
