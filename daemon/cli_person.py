@@ -82,6 +82,7 @@ def main(args) -> int:
               "a mocapd of another version?)", file=sys.stderr)
         return 1
     rid = int(requested["id"])
+    checked = (reply.get("person") or {}).get("sets_checked")  # (to tell "no set to take it on" apart)
     end = time.monotonic() + args.wait
     last = (reply.get("person") or {}).get("last")
     while args.wait > 0 and not (last and int(last.get("id", 0)) >= rid) and time.monotonic() < end:
@@ -99,8 +100,12 @@ def main(args) -> int:
             print(f"person {action}: requested (request {rid}); `mocapd person` tells the outcome")
         return 0
     if not (last and int(last.get("id", 0)) >= rid):
-        print(f"mocapd person: request {rid} ({action}) not decided within {args.wait:g} s (are frame sets "
-              f"coming? see mocapd status)", file=sys.stderr)
+        now_checked = (reply.get("person") or {}).get("sets_checked")
+        why = ("are frame sets coming? see mocapd status" if checked is None or now_checked is None
+               or now_checked > checked else
+               "no frame set of two or more calibrated views came meanwhile, and the person check runs only on "
+               "those: see mocapd status, mocapd_sets_fused_total{views}")
+        print(f"mocapd person: request {rid} ({action}) not decided within {args.wait:g} s ({why})", file=sys.stderr)
         return 1
     if int(last["id"]) > rid:
         print(f"mocapd person: request {rid} ({action}) was replaced by a later one (request {last['id']}, "

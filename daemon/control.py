@@ -24,7 +24,8 @@ Wire format: the client sends one line of JSON ``{"cmd": "estop" | "clear" |
 of JSON back: ``{"ok": true, "estop": bool, "reason": str, "trips": int, "sinks":
 {...stats...}}`` (and ``"person"``: the pipeline's ``stats()["person"]``, where it has one:
 ``check`` bool and ``off`` (why not), ``followed`` [x, y, z] world metres or null, ``views``,
-``pending``, ``requests``, ``switches``, ``last`` {id, action, result: switched | kept |
+``pending``, ``requests``, ``switches``, ``sets_checked`` (sets of two or more calibrated views, the
+only ones a request is taken on), ``last`` {id, action, result: switched | kept |
 reacquired | nobody, message, followed}) or ``{"ok": false, "error": str}``. The
 reply to a clear also has ``"cleared": bool``: a clear does not take while an e-stop input
 (``estop_input``) is active; then ``estop`` stays true and ``reason`` says which input. The

@@ -865,6 +865,7 @@ class Pipeline:
         self._person_reacquire: dict | None = None
         self._person_last: dict | None = None
         self._person_switches = 0
+        self._person_sets = 0  # sets the person check ran on (two or more calibrated views)
         self._person_set_ns: int | None = None  # the time of the last set checked
         # bumped when the rig follows another person by request, or a looping file starts again
         # (_note_loop): the fusion's and the fit's tracking restart on it (a new body, not a jump)
@@ -1335,6 +1336,7 @@ class Pipeline:
                 cams[n] = cm
         if len(cams) < 2:
             return views
+        self._person_sets += 1  # (a set of two or more calibrated views: the only ones a request is taken on)
         names = list(cams)
         ts = min(views[n].frame.timestamp_ns for n in names)
         uv = np.full((len(names), N_KP, 2), np.nan)
@@ -1581,6 +1583,7 @@ class Pipeline:
             "pending": pending,  # a request not decided yet
             "requests": self._person_ids,
             "switches": self._person_switches,  # "next" requests that switched
+            "sets_checked": self._person_sets,  # sets of two or more calibrated views checked so far
             "last": dict(self._person_last) if self._person_last is not None else None,
         }
 

@@ -172,6 +172,7 @@ def test_next_follows_the_other_person_and_reacquire_returns_to_the_start_rule()
     assert asked == {(c, 11, "elsewhere") for c in NAMES} | {(c, 26, "restart") for c in NAMES}
     p = st["person"]
     assert p["check"] and p["switches"] == 1 and p["requests"] == 2 and p["pending"] is None
+    assert p["sets_checked"] == 40  # every set held four calibrated views
     assert p["followed"] == pytest.approx(A[HIP], abs=0.05) and p["views"] == NAMES
     assert p["last"]["id"] == first + 1 and p["last"]["result"] == "reacquired"
     assert "another person than before" in p["last"]["message"]
@@ -302,6 +303,8 @@ class PersonTarget:
         self.result, self.message, self.after, self.refuse = result, message, after, refuse
         self.requests: list[str] = []
         self.reads = 0
+        self.sets_per_read = 1  # multi-view sets the person check runs on between two status reads
+        self.sets_checked = 0
 
     def estop(self, latched=True):
         self.estopped = latched
@@ -320,10 +323,11 @@ class PersonTarget:
         if n and self.reads > self.after:
             last = {"id": n, "action": self.requests[-1], "result": self.result, "message": self.message,
                     "followed": [1.3, 1.0, 0.4]}
+        self.sets_checked += self.sets_per_read
         return {"sinks": {}, "person": {
             "check": True, "off": None, "followed": [0.0, 1.0, 0.0], "views": ["cam0", "cam1"],
             "pending": self.requests[-1] if n and last is None else None, "requests": n, "switches": 0,
-            "last": last}}
+            "sets_checked": self.sets_checked, "last": last}}
 
 
 def test_the_control_socket_takes_a_person_request_and_refuses_a_bad_one_naming_it():
@@ -405,7 +409,11 @@ def test_mocapd_person_next_waits_for_the_outcome_and_says_it(served, capsys):
     assert out.startswith("following the person at (0.00, 1.00, 0.00) m, seen by cam0, cam1") and len(t.requests) == 4
     t.after = 10**6  # never decided
     assert cli_main(["person", "--next", "--wait", "0.3", "--socket", sock]) == 1
-    assert "not decided within 0.3 s" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "not decided within 0.3 s (are frame sets coming?" in err
+    t.sets_per_read = 0  # sets come, but none of two or more views: the request is never taken (a live 4-view
+    assert cli_main(["person", "--next", "--wait", "0.3", "--socket", sock]) == 1  # rig on 2 cores)
+    assert "no frame set of two or more calibrated views came meanwhile" in capsys.readouterr().err
 
 
 def test_mocapd_person_says_no_daemon_and_a_refusal_as_mocapd_estop_does(served, tmp_path, capsys):
