@@ -82,6 +82,7 @@ class FrameGrouper:
         self.adaptive = bool(adaptive)
         self._last_ts: dict[str, int] = {}
         self._intervals: dict[str, deque[int]] = {n: deque(maxlen=15) for n in self.names}
+        self._median: dict[str, int] = {}  # each camera's median interval, once it has enough
         self.wait_ns = int(max_wait_ms * 1e6)
         self._q: dict[str, deque[tuple[Frame, int]]] = {n: deque(maxlen=max_pending) for n in self.names}
         # per camera, the time up to which its frames are decided: its last frame in a set,
@@ -127,11 +128,12 @@ class FrameGrouper:
         self._last_ts[camera] = ts
         if last is None or ts <= last:
             return
-        self._intervals[camera].append(ts - last)
-        if any(len(d) < ADAPTIVE_MIN_INTERVALS for d in self._intervals.values()):
-            return
-        slowest = max(sorted(d)[len(d) // 2] for d in self._intervals.values())
-        self.tol_ns = min(slowest // 2, int(ADAPTIVE_MAX_MS * 1e6))
+        d = self._intervals[camera]
+        d.append(ts - last)
+        if len(d) >= ADAPTIVE_MIN_INTERVALS:  # (only this camera's median can have changed)
+            self._median[camera] = sorted(d)[len(d) // 2]
+        if len(self._median) == len(self.names):
+            self.tol_ns = min(max(self._median.values()) // 2, int(ADAPTIVE_MAX_MS * 1e6))
 
     def poll(self, now_ns: int | None = None) -> list[FrameSet]:
         """Every set that is ready at ``now_ns`` (host clock; default now), oldest first."""
