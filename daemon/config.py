@@ -1202,3 +1202,14 @@ def free_running_files(cfg: Config) -> list[str]:
     meet (``mocapd replay`` paces them together; realtime files play in step)."""
     files = [c.name for c in cfg.cameras if c.kind in ("video", "images", "mcap") and not c.realtime]
     return files if len(cfg.cameras) > 1 else []
+
+
+def free_running_note(cfg: Config) -> str | None:
+    """What check-config and the daemon's start say of :func:`free_running_files` (None: none)."""
+    free = free_running_files(cfg)
+    if not free:
+        return None
+    return (f"camera(s) {', '.join(free)} play their files as fast as they decode (realtime = false) beside "
+            "other cameras: in mocapd run each runs at its own pace, so their frames drift apart and seldom form "
+            "a frame set (realtime = true plays them in step at their timing; mocapd replay takes every frame, "
+            "in step)")

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.daemon.config import CameraConfig, Config, free_running_files
+from mocapd.daemon.config import CameraConfig, Config, free_running_note
 from mocapd.daemon.control import PERSON_ACTIONS
 from mocapd.daemon.errors import DeviceError, MocapError
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
@@ -1066,11 +1066,8 @@ class Pipeline:
         log.info("pipeline started: %d camera(s) %s, %s, %d sink(s)%s", len(self.workers), list(self.workers),
                  "multi-view (triangulation)" if self.multiview else "single view (lifting)", len(self._sinks),
                  ", lossless" if self.lossless else "")
-        if (free := free_running_files(c)) and not self.data_time:
-            log.warning("camera(s) %s play their files as fast as they decode (realtime = false) beside other "
-                        "cameras: each runs at its own pace, so their frames drift apart and rarely form a frame "
-                        "set; set realtime = true to play them in step at their timing, or use mocapd replay "
-                        "(every frame, in step)", ", ".join(free))  # fmt: skip
+        if not self.data_time and (note := free_running_note(c)):
+            log.warning("%s", note)
         return self
 
     def _warm_up(self) -> None:
