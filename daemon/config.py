@@ -112,6 +112,10 @@ class RigConfig(Section):
         "camera's frame interval as its frames come, its fps until then, at most 33.4 ms: each set pairs every "
         "camera's nearest frame, whatever the phases of free-running cameras; a fixed 8 ms had paired two 30 fps "
         "webcams only when their phases were within 8 ms. Give a value for hardware-synchronised cameras)")
+    align_views: bool = Field(True, description="bring each view of a set to the set's time (its earliest frame's): "
+                              "a view whose frame came later is interpolated, keypoint by keypoint, between its "
+                              "previous frame and this one (cameras without hardware sync; frames over 100 ms "
+                              "apart are left as they are)")
     max_set_wait_ms: float = Field(40.0, gt=0, description="wait this long for the other views, then emit with gaps")
     full_parallax_deg: float = Field(15.0, ge=0, lt=180, description="a triangulated keypoint whose views meet at less parallax than this gets a lower confidence, in proportion to its depth information (cameras side by side, a far point, two cameras facing each other)")
     min_parallax_deg: float = Field(3.0, ge=0, lt=180, description="at or below this parallax a keypoint is not triangulated (its depth is undetermined); 0 and 0 turn the check off")

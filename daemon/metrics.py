@@ -172,6 +172,8 @@ COUNTERS: dict[str, tuple[str, list[str]]] = {
     "mocapd_jumps": ("3D keypoints held out of a frame: they jumped farther than a body part can move", []),
     "mocapd_other_person": ("frame sets a camera's view was left out of the fusion: it followed another person "
                             "than the rig's (several people in view)", ["camera"]),
+    "mocapd_views_aligned": ("frame sets a camera's view was interpolated to the set's time in (its frame came "
+                             "later than the set's earliest: cameras without hardware sync)", ["camera"]),
 }
 
 
@@ -193,6 +195,8 @@ def counter_values(s: dict) -> dict[str, dict[tuple, float]]:
     out["mocapd_jumps"][()] = s.get("jumps", 0)
     for cam, v in s.get("other_person", {}).items():
         out["mocapd_other_person"][(cam,)] = v
+    for cam, v in s.get("aligned", {}).items():
+        out["mocapd_views_aligned"][(cam,)] = v
     return out
 
 
@@ -351,6 +355,9 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     other = {lb["camera"]: v for lb, v in m.get("mocapd_other_person_total", []) if v}
     if other:
         lines.append("other person (sets left out): " + ", ".join(f"{c} {int(v)}" for c, v in sorted(other.items())))
+    aligned = {lb["camera"]: v for lb, v in m.get("mocapd_views_aligned_total", []) if v}
+    if aligned:
+        lines.append("views aligned to their set's time: " + ", ".join(f"{c} {int(v)}" for c, v in sorted(aligned.items())))
     sinks: dict[str, dict[str, float]] = collections.defaultdict(dict)
     for lb, v in m.get("mocapd_sink_stat", []):
         sinks[lb["sink"]][lb["stat"]] = v

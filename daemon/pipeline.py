@@ -848,6 +848,14 @@ class Pipeline:
         self._jump_frame: str | None = None
         self._jumps = 0  # keypoints held out by the jump gate
         self._swap_prior: tuple[int, np.ndarray] | None = None  # (t_ns, (26, 3) world, NaN unseen)
+        # each view of a set brought to the set's time (calibration.align: cameras without
+        # hardware sync), and per camera the sets it was interpolated in
+        self._aligner = None
+        if cfg.rig.align_views:
+            from mocapd.calibration.align import ViewAligner
+
+            self._aligner = ViewAligner(min_conf=cfg.fitting.min_conf)
+        self._aligned: dict[str, int] = {}
         # several people in view (_check_person): the person the rig follows, (t_ns, centre (3,),
         # (26, 3) body for the views' regions), and per camera the sets it followed someone else
         self._rig_person: tuple[int, np.ndarray, np.ndarray] | None = None
@@ -1640,6 +1648,8 @@ class Pipeline:
             if self._jump_gate is not None:
                 self._jump_gate.reset()
             self._swap_prior = None
+            if self._aligner is not None:
+                self._aligner.reset()
         ts = min(v.frame.timestamp_ns for v in present.values())
         kps = {k: v.kp for k, v in present.items()}
         # each view with the calibration of its own frame's size (the camera worker may already
@@ -1652,7 +1662,8 @@ class Pipeline:
         try:
             calibrated = [k for k in good if k in calib]
             if self.multiview and len(calibrated) >= 2:
-                kp3d = self._triangulate({k: good[k] for k in calibrated}, calib, ts, seq)
+                kp3d = self._triangulate({k: good[k] for k in calibrated}, calib, ts, seq,
+                                         {k: present[k].frame for k in calibrated})
                 if kp3d is not None and _n_good(kp3d.conf, thr) < min_kp:
                     kp3d = None
             if kp3d is None and good:
@@ -1697,7 +1708,8 @@ class Pipeline:
         except Closed:
             pass
 
-    def _triangulate(self, kps: dict[str, Keypoints2p5D], calib: dict, ts: int, seq: int) -> Keypoints3D | None:
+    def _triangulate(self, kps: dict[str, Keypoints2p5D], calib: dict, ts: int, seq: int,
+                     frames: dict | None = None) -> Keypoints3D | None:
         names = list(kps)
         cams = [calib[n] for n in names]
         uv = np.stack([kps[n].uv_px for n in names])
@@ -1713,6 +1725,15 @@ class Pipeline:
             for c, g in zip(*np.nonzero(swapped), strict=True):
                 key = f"{names[c]}:{SWAP_GROUP_NAMES[g]}"
                 self._swaps[key] = self._swaps.get(key, 0) + 1
+        if self._aligner is not None and frames is not None:
+            # (after the swap correction: each view is interpolated between two frames with the
+            # same labels; what it keeps is this frame as it was seen, at its own time; never
+            # across a change of frame size or a looping file's wrap)
+            fr = [frames[n] for n in names]
+            uv, conf, moved = self._aligner(names, uv, conf, [f.timestamp_ns for f in fr], ts,
+                                            [(tuple(f.size_wh), (f.meta or {}).get("loop_pass")) for f in fr])
+            for c in np.flatnonzero(moved):
+                self._aligned[names[c]] = self._aligned.get(names[c], 0) + 1
         rig = self.cfg.rig
         xyz, c3, used = self.comp.triangulate(cams, uv, conf, min_views=2, full_parallax_deg=rig.full_parallax_deg,
                                               min_parallax_deg=rig.min_parallax_deg)  # fmt: skip
@@ -2057,6 +2078,7 @@ class Pipeline:
             "swaps": dict(self._swaps),
             # frame sets each camera followed another person than the rig's, left out of the fusion
             "other_person": dict(self._other_person),
+            "aligned": dict(self._aligned),
             # several people in view: whom the rig follows, the operator's requests (request_person)
             "person": self._person_stats(),
             "loop_restarts": self.loop_restarts,  # looping file sources that started again (_note_loop)

@@ -492,6 +492,10 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
     if other:  # views on someone else than the rig's person, left out of those sets
         rows.append(("other person", ", ".join(f"{cam} {n} set(s)" for cam, n in other.items())
                      + " left out (following someone else)"))
+    aligned = {cam: n for cam, n in sorted(run.stats.get("aligned", {}).items()) if n}
+    if aligned:  # views whose frames came later than their set's (cameras without hardware sync)
+        rows.append(("views aligned", ", ".join(f"{cam} {n} set(s)" for cam, n in aligned.items())
+                     + " interpolated to the set's time"))
     for name, st in run.stats.get("sinks", {}).items():
         keys = [k for k in ("sent", "submitted", "drops", "errors", "clients") if k in st]
         rows.append((f"sink {name}", ", ".join(f"{k} {st[k]}" for k in keys) or "-"))

@@ -304,6 +304,28 @@ def test_the_scrape_exports_swaps_per_camera_and_group_and_the_jumps():
     assert "swaps" not in quiet and "jumps" not in quiet
 
 
+def test_the_scrape_exports_the_sets_each_cameras_view_was_aligned_to_the_sets_time():
+    """Cameras without hardware sync: the sets each view was interpolated to its set's time in
+    (``stats()["aligned"]``), per camera, carried over a reload, and a `mocapd status` line
+    while any is non-zero."""
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    m1 = PipelineMetrics(lambda: {"aligned": {"cam02": 30}})
+    m2 = PipelineMetrics(lambda: {"aligned": {"cam02": 5, "cam04": 12, "cam01": 0}})
+    m2.carry_over(m1)
+    s = _samples(m2.registry)
+    assert s[("mocapd_views_aligned_total", (("camera", "cam02"),))] == 35
+    assert s[("mocapd_views_aligned_total", (("camera", "cam04"),))] == 12
+
+    def table(reg):
+        return format_status(parse_exposition(generate_latest(reg).decode()))
+
+    assert "views aligned to their set's time: cam02 35, cam04 12\n" in table(m2.registry) + "\n"
+    assert "aligned" not in table(PipelineMetrics(lambda: {"aligned": {"cam01": 0}}).registry)
+
+
 def test_the_scrape_exports_the_sets_each_camera_followed_another_person():
     """Several people in view: the sets each view was left out of for following someone else
     than the rig's person (``stats()["other_person"]``), per camera, carried over a reload, and
@@ -760,11 +782,12 @@ def test_the_replay_summary_names_the_swaps_undone_and_the_jumps_held_out():
         return dict(summary_rows(ReplayRun([_row(i + 1, 0) for i in range(3)], ["cam0", "cam1"], 3.0, stats, {})))
 
     got = rows({"swaps": {"cam1:legs": 21, "cam1:arms": 4, "cam0:face": 0}, "jumps": 7,
-                "other_person": {"cam1": 21, "cam0": 0}})
+                "other_person": {"cam1": 21, "cam0": 0}, "aligned": {"cam1": 40, "cam0": 0}})
     assert got["swaps undone"] == "cam1 arms 4, cam1 legs 21" and got["jumps held out"] == "7 keypoint(s)"
     assert got["other person"] == "cam1 21 set(s) left out (following someone else)"
-    quiet = rows({"swaps": {"cam0:face": 0}, "jumps": 0, "other_person": {"cam0": 0}})
-    assert "swaps undone" not in quiet and "jumps held out" not in quiet and "other person" not in quiet
+    assert got["views aligned"] == "cam1 40 set(s) interpolated to the set's time"
+    quiet = rows({"swaps": {"cam0:face": 0}, "jumps": 0, "other_person": {"cam0": 0}, "aligned": {"cam0": 0}})
+    assert not {"swaps undone", "jumps held out", "other person", "views aligned"} & set(quiet)
 
 
 def test_a_realtime_replay_below_0_9_of_the_recorded_speed_says_it_fell_behind():

@@ -300,6 +300,59 @@ def test_left_right_swaps_are_undone_before_triangulation_and_counted(n_cams):
     assert priors[0] is None and any(p is not None and p.shape == (26, 3) for p in priors[1:])
 
 
+@pytest.mark.parametrize("grouper", ["fake", "real"])
+@pytest.mark.parametrize("align", [True, False])
+def test_a_late_view_is_brought_to_the_sets_time_before_triangulation(grouper, align):
+    """Cameras without hardware sync: cam1's frames come 4 ms after cam0's. With ``[rig]
+    align_views`` each set hands the triangulation cam1's keypoints where they were at the
+    set's time (cam0's frame), interpolated between cam1's previous frame and this one, and
+    counts it per camera; without it, as cam1 saw them 4 ms later."""
+    from daemon_fakes import FakeDetector, StampRig
+
+    from mocapd.daemon.metrics import counter_values
+
+    names = ["cam0", "cam1"]
+    rig = StampRig(lambda cam, seq, ts: ts + (4_000_000 if cam == "cam1" else 0), fps=100)
+    t0 = rig.t0_ns
+
+    class MovingDetector(FakeDetector):  # the body moves 1 px per 10 ms, as each frame's time says
+        def process(self, frame):
+            kp = super().process(frame)
+            return dataclasses.replace(kp, uv_px=BASE_UV + (frame.timestamp_ns - t0) * 1e-7)
+
+    seen = []
+
+    def tri(cams, uv, conf, min_views=2, **kw):
+        seen.append(uv.copy())
+        return fake_triangulate(cams, uv, conf, min_views)
+
+    fitter = FakeFitter()
+    comp = make_components(rig, [FakeSink(queue_len=1000)], fitter, calibration_for(names))
+    comp.make_detector, comp.triangulate = MovingDetector, tri
+    comp.correct_swaps = None
+    if grouper == "real":
+        comp.make_grouper = pytest.importorskip("mocapd.drivers.cameras.grouping").FrameGrouper
+    pipe = Pipeline(config(2, calibrated=True, rig={"calibration": "calib.toml", "sync_tolerance_ms": 4.5,
+                                                     "align_views": align}), comp)  # fmt: skip
+    pipe.start()
+    try:
+        assert wait_until(lambda: sum(len(u) == 2 for u in seen) > 15)
+    finally:
+        assert pipe.stop(3)
+    pairs = [u for u in seen if len(u) == 2][1:]  # (the first set has no previous frame of cam1)
+    late = np.array([float(np.mean(u[1] - u[0])) for u in pairs])  # cam1's keypoints ahead of cam0's, px
+    n_aligned = pipe.stats()["aligned"].get("cam1", 0)
+    if align:
+        # every set whose previous cam1 frame lay within 100 ms: exactly on cam0's (the motion is
+        # a straight line); a set after a skipped frame too (the interpolation spans the gap)
+        assert (np.abs(late) < 1e-6).sum() >= len(pairs) - 2 and n_aligned >= len(pairs) - 2
+        assert "cam0" not in pipe.stats()["aligned"]  # the view at the set's time is as it came
+        assert counter_values(pipe.stats())["mocapd_views_aligned"][("cam1",)] == n_aligned
+    else:
+        np.testing.assert_allclose(late, 0.4, atol=1e-6)
+        assert n_aligned == 0
+
+
 def test_stalled_sink_does_not_slow_capture_and_counts_drops():
     def run(stalled: bool):
         rig = FakeRig(fps=100)
