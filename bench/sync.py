@@ -216,26 +216,17 @@ def main(argv=None) -> int:
 
     kps, cams = detections(args.out, args.frames)
     offsets = args.offset or list(range(1, args.step))
-    if args.replay:
-        print("| rig | late views | fusion | four-view sets | 3D mean mm | median | p90 | wrists+ankles mean | p90 |"
-              f"\n|{' --- |' * 9}")
-        for off in offsets:
-            r = run_replay(args.out, args.step, off)
-            for key in ("plain", "aligned"):
-                s = r[key]
-                print(f"| {60 / args.step:g} fps | {LATE[0]}, {LATE[1]} +{1e3 * off / 60:.1f} ms | {key} | "
-                      f"{s['sets']} | {s['mean']:.1f} | {s['median']:.1f} | {s['p90']:.1f} | {s['fast_mean']:.1f} | "
-                      f"{s['fast_p90']:.1f} |")
-        return 0
-    print(f"| rig | late views | fusion | sets | 3D mean mm | median | p90 | wrists+ankles mean | p90 | "
-          f"late views' 2D px mean | p90 |\n|{' --- |' * 11}")
+    cols = ["sets", "mean", "median", "p90", "fast_mean", "fast_p90"] + ([] if args.replay else ["px_mean", "px_p90"])
+    head = ["rig", "late views", "fusion", "four-view sets" if args.replay else "sets", "3D mean mm", "median",
+            "p90", "wrists+ankles mean", "p90"] + ([] if args.replay else ["late views' 2D px mean", "p90"])
+    print(f"| {' | '.join(head)} |\n|{' --- |' * len(head)}")
     for off in offsets:
-        r = run(kps, cams, args.step, off, FittingConfig().min_conf)
+        r = run_replay(args.out, args.step, off) if args.replay else run(kps, cams, args.step, off,
+                                                                          FittingConfig().min_conf)
         for key in ("plain", "aligned"):
-            s = r[key]
-            print(f"| {60 / args.step:g} fps | {LATE[0]}, {LATE[1]} +{1e3 * off / 60:.1f} ms | {key} | {s['sets']} | "
-                  f"{s['mean']:.1f} | {s['median']:.1f} | {s['p90']:.1f} | {s['fast_mean']:.1f} | "
-                  f"{s['fast_p90']:.1f} | {s['px_mean']:.1f} | {s['px_p90']:.1f} |")
+            vals = [f"{r[key][c]:.0f}" if c == "sets" else f"{r[key][c]:.1f}" for c in cols]
+            print(f"| {60 / args.step:g} fps | {LATE[0]}, {LATE[1]} +{1e3 * off / 60:.1f} ms | {key} | "
+                  f"{' | '.join(vals)} |")
     return 0
 
 
