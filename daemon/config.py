@@ -108,10 +108,11 @@ class RigConfig(Section):
 
     calibration: str | None = Field(None, description="anipose/Pose2Sim calibration TOML; none = per-camera FOV")
     sync_tolerance_ms: float | None = Field(
-        None, gt=0, description="frames within this of each other form one set (default: half the slowest "
-        "camera's frame interval as its frames come, its fps until then, at most 33.4 ms: each set pairs every "
-        "camera's nearest frame, whatever the phases of free-running cameras; a fixed 8 ms had paired two 30 fps "
-        "webcams only when their phases were within 8 ms. Give a value for hardware-synchronised cameras)")
+        None, gt=0, description="frames within this of each other form one set (default: a fraction of the "
+        "slowest camera's frame interval as its frames come, its fps until then, at most 33.4 ms: three quarters "
+        "with align_views, which holds every camera of a free-running rig in one set whatever their phases, else "
+        "half, each set pairing every camera's nearest frame; a fixed 8 ms had paired two 30 fps webcams only "
+        "when their phases were within 8 ms. Give a value for hardware-synchronised cameras)")
     align_views: bool = Field(True, description="bring each view of a set to the set's time (its earliest frame's): "
                               "a view whose frame came later is interpolated, keypoint by keypoint, between its "
                               "previous frame and this one (cameras without hardware sync; frames over 100 ms "
@@ -554,13 +555,29 @@ class Config(Section):
     # set by load_config: where the file was (relative paths resolve against it)
     source: Annotated[str | None, Field(exclude=True)] = None
 
+    def grouping_window_fraction(self) -> float:
+        """The adaptive grouping's window as a fraction of the slowest camera's frame interval:
+        three quarters when each view is brought to its set's time afterwards (``[rig]
+        align_views``), else half (each set takes every camera's nearest frame); see
+        :mod:`mocapd.drivers.cameras.grouping`."""
+        from mocapd.drivers.cameras.grouping import (
+            ADAPTIVE_WINDOW_FRACTION,
+            ALIGNED_WINDOW_FRACTION,
+        )
+
+        return ALIGNED_WINDOW_FRACTION if self.rig.align_views else ADAPTIVE_WINDOW_FRACTION
+
     def sync_tolerance_ms(self) -> float:
-        """The frame grouping's tolerance: ``[rig] sync_tolerance_ms``, else half the frame
-        period of the slowest camera by its ``fps`` (8.3 ms at 60 fps, 16.7 ms at 30), where the
-        adaptive grouping starts (:class:`~mocapd.drivers.cameras.grouping.FrameGrouper`)."""
+        """The frame grouping's tolerance: ``[rig] sync_tolerance_ms``, else the adaptive
+        window's fraction of the slowest camera's frame period by its ``fps`` (aligned: 25 ms at
+        30 fps, 12.5 at 60; else half: 16.7, 8.3), at most ADAPTIVE_MAX_MS, where the adaptive
+        grouping starts (:class:`~mocapd.drivers.cameras.grouping.FrameGrouper`)."""
+        from mocapd.drivers.cameras.grouping import ADAPTIVE_MAX_MS
+
         if self.rig.sync_tolerance_ms is not None:
             return float(self.rig.sync_tolerance_ms)
-        return 500.0 / min((c.fps for c in self.cameras), default=60.0)
+        return min(1000.0 * self.grouping_window_fraction() / min((c.fps for c in self.cameras), default=60.0),
+                   ADAPTIVE_MAX_MS)
 
     def outputs_dir(self) -> Path:
         """The folder relative ``[[outputs]]`` paths (file sinks, DBC files) are taken from:

@@ -1050,7 +1050,10 @@ class Pipeline:
             if self._grouper is None:
                 self._grouper = self.comp.make_grouper(*args)
             if c.rig.sync_tolerance_ms is None and hasattr(self._grouper, "adaptive"):
-                self._grouper.adaptive = True  # (half the slowest camera's frame interval, as they come)
+                # (a fraction of the slowest camera's frame interval, as they come: three
+                # quarters when the views are brought to their set's time, else half)
+                self._grouper.adaptive = True
+                self._grouper.window_fraction = c.grouping_window_fraction()
         self._sinks = list(self.comp.build_sinks([o for o in c.outputs if o.enabled], c.outputs_dir()))
         for s in self._sinks:  # replay --fast: the file sinks keep every pose (submit waits)
             s.lossless = self.lossless

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mocapd.daemon.config import CameraConfig
 from mocapd.drivers.cameras import open_camera, sync_timelines
@@ -159,6 +160,42 @@ def test_free_running_cameras_pair_their_nearest_frames_whatever_their_phase():
             assert not any(s.complete for s in fixed)  # (what it was)
 
 
+def _rig_sets(g, phases_ms, jitter_ms, n=90, seed=0, period_ms=1000 / 30):
+    """Free-running cameras "c0".. at ``phases_ms`` within a period, their timestamps with
+    Gaussian jitter, each frame arriving 5 ms after capture: the sets after the first ten (the
+    adaptive window starts once every camera has shown three intervals)."""
+    rng = np.random.default_rng(seed)
+    events = sorted((k * period_ms + ph + rng.normal(0, jitter_ms), f"c{c}", k)
+                    for k in range(n) for c, ph in enumerate(phases_ms))  # fmt: skip
+    sets = []
+    for t, cam, k in events:
+        g.push(fr(cam, t, k), now_ns=int((t + 5) * MS))
+        sets += g.poll(now_ns=int((t + 5) * MS))
+    return (sets + g.flush())[10:-1]
+
+
+@pytest.mark.parametrize("phases", [(0.0, 11.0, 22.0), (0.0, 6.0, 13.0, 20.0), (0.0, 16.7)])
+def test_views_brought_to_their_sets_time_let_the_window_hold_any_phases(phases):
+    """Three or four free-running cameras whose phases do not fit in half a period, or two
+    near half a period apart whose timestamps jitter by 0.5 ms: with half a period every set
+    (or every flip between the two pairings) left a view out; with the three-quarter window of
+    an aligning rig every set is whole, each spanning at most three quarters of a period."""
+    from mocapd.drivers.cameras.grouping import ALIGNED_WINDOW_FRACTION
+
+    names = [f"c{i}" for i in range(len(phases))]
+    whole = {}
+    for frac in (0.5, ALIGNED_WINDOW_FRACTION):
+        g = FrameGrouper(names, tolerance_ms=8, max_wait_ms=40, adaptive=True)
+        g.window_fraction = frac
+        sets = _rig_sets(g, phases, 0.5)
+        whole[frac] = sum(s.complete for s in sets) / len(sets)
+        if frac == ALIGNED_WINDOW_FRACTION:
+            assert all(s.complete for s in sets), [s.present for s in sets if not s.complete]
+            assert max(s.spread_ms for s in sets) <= 0.75 * 1000 / 30 + 0.1
+            assert g.tol_ns == pytest.approx(0.75 * 1e9 / 30, rel=0.05)
+    assert whole[0.5] < 0.85, whole  # (what half a period gave)
+
+
 def test_the_adaptive_tolerance_follows_the_slowest_camera_and_stays_bounded():
     g = FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=40, adaptive=True)
     _free_running(g, 10.0, period_ms=1000 / 60, second_period_ms=1000 / 15)  # b slowed to 15 fps
@@ -178,13 +215,17 @@ def test_the_pipeline_groups_adaptively_unless_the_rig_gives_a_tolerance():
     from tests.daemon_fakes import FakeRig, config, make_components
 
     comp = dataclasses.replace(make_components(FakeRig(fps=50, n_frames=3)), make_grouper=FrameGrouper)
-    for rig, adaptive, tol_ms in (({}, True, 500 / 30), ({"sync_tolerance_ms": 5.0}, False, 5.0)):
+    for rig, adaptive, tol_ms, frac in (({}, True, 25.0, 0.75), ({"align_views": False}, True, 500 / 30, 0.5),
+                                        ({"sync_tolerance_ms": 5.0}, False, 5.0, 0.5)):  # fmt: skip
         cfg = config(2, rig=rig)
-        assert cfg.sync_tolerance_ms() == tol_ms  # (the default: half the slowest camera's configured period)
+        # (where the adaptive window starts: its fraction of the slowest camera's configured
+        # period, three quarters when the views are brought to their set's time)
+        assert cfg.sync_tolerance_ms() == tol_ms
         pipe = Pipeline(cfg, comp)
         pipe.start()
         try:
             assert pipe._grouper.adaptive is adaptive and pipe._grouper.tol_ns == int(tol_ms * 1e6)
+            assert pipe._grouper.window_fraction == frac
         finally:
             pipe.stop(2)
 

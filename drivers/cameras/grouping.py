@@ -19,8 +19,18 @@ afresh after its clock jumped.
 
 Free-running cameras (webcams, no hardware sync) have any phase: two 30 fps cameras 12 ms
 apart never met within 8 ms, so every set held one view. With ``adaptive`` the tolerance
-follows the frames: half the slowest camera's median frame interval (8.3 ms at 60 fps, 16.7 ms
-at 30), so each set takes every camera's nearest frame, at most half a period apart.
+follows the frames: ``window_fraction`` of the slowest camera's median frame interval, at most
+ADAPTIVE_MAX_MS. Half (the default: 8.3 ms at 60 fps, 16.7 ms at 30) makes each set take every
+camera's nearest frame, at most half a period apart. But the phases of several cameras fit in
+half a period only when some gap between consecutive phases is half a period or more (four
+cameras at random phases: one time in two, three: three in four), else every set leaves a view
+out; and two cameras near half a period apart flip between the two pairings with their
+timestamps' jitter, leaving a view out at each flip. Three quarters (ALIGNED_WINDOW_FRACTION,
+what the pipeline uses when it brings each view to its set's time afterwards,
+calibration/align.py) needs a gap of a quarter period: any phases of four cameras but evenly
+spaced ones, 99.6 % of random phases of five, 85 % of eight; and a pairing, once made, holds
+for every phase between a quarter and three quarters of a period (the other camera's frame
+anchors the set when it is first), so jitter no longer flips it.
 """
 
 from __future__ import annotations
@@ -36,6 +46,10 @@ from mocapd.drivers.frame import Frame
 #: most (half a 15 fps period: frames further apart are not one instant of a moving body)
 ADAPTIVE_MIN_INTERVALS = 3
 ADAPTIVE_MAX_MS = 33.4
+#: the adaptive window as a fraction of the slowest camera's frame interval: half (nearest
+#: frames), or three quarters where the views are brought to their set's time afterwards
+ADAPTIVE_WINDOW_FRACTION = 0.5
+ALIGNED_WINDOW_FRACTION = 0.75
 
 
 @dataclass(frozen=True)
@@ -76,10 +90,11 @@ class FrameGrouper:
         if not self.names:
             raise ValueError("FrameGrouper needs at least one camera name")
         self.tol_ns = int(tolerance_ms * 1e6)
-        # adaptive: the tolerance follows the cameras' frame intervals as they come (half the
-        # slowest camera's median interval, at most ADAPTIVE_MAX_MS), tolerance_ms until each
-        # camera has shown ADAPTIVE_MIN_INTERVALS of them
+        # adaptive: the tolerance follows the cameras' frame intervals as they come
+        # (window_fraction of the slowest camera's median interval, at most ADAPTIVE_MAX_MS),
+        # tolerance_ms until each camera has shown ADAPTIVE_MIN_INTERVALS of them
         self.adaptive = bool(adaptive)
+        self.window_fraction = ADAPTIVE_WINDOW_FRACTION
         self._last_ts: dict[str, int] = {}
         self._intervals: dict[str, deque[int]] = {n: deque(maxlen=15) for n in self.names}
         self._median: dict[str, int] = {}  # each camera's median interval, once it has enough
@@ -121,9 +136,10 @@ class FrameGrouper:
                 q.append((frame, now))
 
     def _adapt(self, camera: str, ts: int) -> None:
-        """One more frame of ``camera`` at ``ts``: its interval noted, the tolerance made half
-        the slowest camera's median interval (every set then takes each camera's nearest frame
-        however the free-running cameras' phases lie), at most ADAPTIVE_MAX_MS."""
+        """One more frame of ``camera`` at ``ts``: its interval noted, the tolerance made
+        ``window_fraction`` of the slowest camera's median interval (half: every set then takes
+        each camera's nearest frame however the free-running cameras' phases lie), at most
+        ADAPTIVE_MAX_MS."""
         last = self._last_ts.get(camera)
         self._last_ts[camera] = ts
         if last is None or ts <= last:
@@ -133,7 +149,7 @@ class FrameGrouper:
         if len(d) >= ADAPTIVE_MIN_INTERVALS:  # (only this camera's median can have changed)
             self._median[camera] = sorted(d)[len(d) // 2]
         if len(self._median) == len(self.names):
-            self.tol_ns = min(max(self._median.values()) // 2, int(ADAPTIVE_MAX_MS * 1e6))
+            self.tol_ns = min(int(max(self._median.values()) * self.window_fraction), int(ADAPTIVE_MAX_MS * 1e6))
 
     def poll(self, now_ns: int | None = None) -> list[FrameSet]:
         """Every set that is ready at ``now_ns`` (host clock; default now), oldest first."""
