@@ -4,6 +4,7 @@
     mocapd calibrate extrinsics --intrinsics calib.toml --camera cam01 DIR_OR_VIDEO --camera cam02 ... --out calib.toml
     mocapd calibrate import-qca Calib.qca.txt --out calib.toml
     mocapd calibrate show calib.toml
+    mocapd calibrate sync --calib calib.toml cam01.npz cam02.npz   # recordings without a shared clock
     mocapd calibrate board --board charuco --corners 6x4 --square-mm 40 --out board.png
 """
 
@@ -88,6 +89,10 @@ def add_arguments(p) -> None:
     pb.add_argument("--out", required=True, help="image to write (.png, .bmp, .tif, .jpg); an existing file is "
                     "replaced only when it is a board image this command wrote")
 
+    from mocapd.calibration import cli_sync
+
+    cli_sync.add_parser(sub, number_arg)
+
     ps = sub.add_parser("show", help="print a calibration file (TOML or .qca.txt)")
     ps.add_argument("file")
     ps.add_argument("--json", action="store_true", help="machine-readable output")
@@ -99,6 +104,10 @@ def main(args) -> int:
     if cmd is None:
         args._calib_parser.print_help()
         return 2
+    if cmd == "sync":
+        from mocapd.calibration import cli_sync
+
+        return cli_sync.main(args)
     return {"intrinsics": _intrinsics, "extrinsics": _extrinsics, "import-qca": _import_qca, "board": _board_png,
             "show": _show}[cmd](args)
 

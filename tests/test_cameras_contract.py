@@ -452,3 +452,25 @@ def test_sources_open_together_share_a_timeline_without_sync(tmp_path, monkeypat
     fc = c.read(1.0)
     c.close()
     assert abs(fc.timestamp_ns - t0) < 0.1e9          # all closed before: a new timeline starts now
+
+
+@pytest.mark.parametrize("kind", ["images", "video", "mcap", "synthetic", "fake"])
+def test_time_offset_ms_puts_a_files_frames_that_much_later_on_the_rigs_timeline(tmp_path, kind):
+    """[[cameras]] time_offset_ms (recordings without a shared clock, `mocapd calibrate
+    sync`): every file-like source's frames carry their file time plus the offset, in their
+    stamp and their pts, on the timeline of the sources beside them."""
+    path = {"images": lambda: _images(tmp_path / "imgs"), "video": lambda: _video(tmp_path / "v.avi"),
+            "mcap": lambda: _mcap(tmp_path / "r.mcap")}.get(kind, lambda: "toy")()
+    got = {}
+    for shift in (0.0, 250.0, -40.0):
+        src = open_camera(CameraConfig(name="cam", kind=kind, path=str(path), width=W, height=H, fps=FPS,
+                                       realtime=False, time_offset_ms=shift)).open()  # fmt: skip
+        try:
+            epoch = sync_timelines([src])
+            frames = [src.read(1.0) for _ in range(3)]
+        finally:
+            src.close()
+        got[shift] = ([f.meta["pts_ns"] for f in frames], [f.timestamp_ns - epoch for f in frames])
+    for shift in (250.0, -40.0):
+        for k in range(2):  # pts and stamp
+            assert [a - b for a, b in zip(got[shift][k], got[0.0][k], strict=True)] == [int(shift * 1e6)] * 3

@@ -156,6 +156,9 @@ class _TimelineSource(CameraSource):
         self.late_skipped = 0
         self._late_since: int | None = None  # when this run of skips began (monotonic ns)
         self._started = False  # a first frame was taken (it is never late)
+        # [[cameras]] time_offset_ms: where this file's frames lie on the rig's timeline (a
+        # recording of a camera without the others' clock); file time + loop offset + this
+        self._shift_ns = int(round(float(getattr(cfg, "time_offset_ms", 0.0) or 0.0) * 1e6))
 
     def join_timeline(self, timeline: Timeline) -> None:
         """Put this source on ``timeline`` (instead of :data:`SHARED`); call after opening and
@@ -218,7 +221,7 @@ class _TimelineSource(CameraSource):
         slot = round(pts / period) // stride
         if stride > 1 and slot == round(self._last_pts_ns / period) // stride:
             return True
-        if now - (self._t0 + pts) <= stride * period:
+        if now - (self._t0 + pts + self._shift_ns) <= stride * period:
             self._late_since = None
             return False
         # fell behind on a sparse grid it had kept (a new run of skips): a coarser grid
@@ -257,6 +260,7 @@ class _TimelineSource(CameraSource):
                 self.late_skipped += 1
                 img, pts, meta = self._next_wrapped()
             self._started = True
+            pts += self._shift_ns  # (on the rig's timeline)
             if self._timeline is None:
                 self._timeline = SHARED
                 self._t0 = SHARED.join(self, pts)

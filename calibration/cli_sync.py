@@ -1,0 +1,112 @@
+"""``mocapd calibrate sync``: time offsets of cameras recorded without a shared clock.
+
+    mocapd keypoints cam01.mp4 --out cam01.npz     # (each view's 2D keypoints, once)
+    mocapd calibrate sync --calib calib.toml cam01.npz cam02.npz cam03.npz
+    mocapd calibrate sync take.mcap                # a recording's own keypoints and calibration
+
+Prints each camera's offset against the reference (the first, or ``--ref``), as the
+``time_offset_ms`` its ``[[cameras]]`` entry takes (see :mod:`mocapd.calibration.sync`). Exit
+status 1 when an offset could not be determined (the person hardly moved, or the views share
+too few keypoints), naming the camera; its line is then left out of the TOML lines.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def add_parser(sub, number_arg) -> None:
+    p = sub.add_parser("sync", help="time offsets of cameras recorded without a shared clock (from 2D keypoints)")
+    p.add_argument("inputs", nargs="+", help="`mocapd keypoints` .npz files (one per camera) or one .mcap recording")
+    p.add_argument("--calib", default=None, help="calibration (TOML or .qca.txt); default: the recording's")
+    p.add_argument("--ref", default=None, help="the camera the others are timed against (default: the first)")
+    p.add_argument("--max-offset-s", type=number_arg(), default=2.0, help="search offsets within this (seconds)")
+    p.add_argument("--min-conf", type=number_arg(float, 0.0, 1.0, low_inclusive=True), default=0.5,
+                   help="keypoints below this confidence are not used")
+
+
+def _tracks(inputs: list[str]):
+    """({camera: Track}, {camera: frame size}, the recording's calibration or None)."""
+    from mocapd.calibration.sync import Track
+    from mocapd.daemon.errors import ConfigError
+
+    paths = [Path(p).expanduser() for p in inputs]
+    for p in paths:
+        if not p.is_file():
+            raise ConfigError(f"{p}: no such file")
+    if len(paths) == 1 and paths[0].suffix.lower() == ".mcap":
+        from mocapd.drivers.recording import read_recording
+
+        rec = read_recording(paths[0], images=False)
+        tracks, sizes = {}, {}
+        for name, kps in sorted(rec.keypoints.items()):
+            kps = sorted(kps, key=lambda k: k.timestamp_ns)
+            if len(kps) >= 2:
+                tracks[name] = Track(np.array([k.timestamp_ns for k in kps], np.int64),
+                                     np.stack([k.uv_px for k in kps]), np.stack([k.conf for k in kps]))
+                frames = rec.frames.get(name) or []
+                sizes[name] = frames[0].size_wh if frames else None
+        return tracks, sizes, rec.calibration or None
+    tracks, sizes = {}, {}
+    for p in paths:
+        if p.suffix.lower() != ".npz":
+            raise ConfigError(f"{p}: not a `mocapd keypoints` .npz (or give exactly one .mcap)")
+        with np.load(p, allow_pickle=False) as d:
+            missing = [k for k in ("camera", "timestamps_ns", "kp2d", "conf", "size_wh") if k not in d]
+            if missing:
+                raise ConfigError(f"{p}: not a `mocapd keypoints` file (no {', '.join(missing)})")
+            name = str(d["camera"])
+            if name in tracks:
+                raise ConfigError(f"{p}: camera {name!r} twice")
+            uv = np.asarray(d["kp2d"], np.float64)
+            tracks[name] = Track(np.asarray(d["timestamps_ns"], np.int64), uv, np.asarray(d["conf"], np.float64))
+            sizes[name] = tuple(int(x) for x in d["size_wh"])
+    return tracks, sizes, None
+
+
+def main(args) -> int:
+    from mocapd.calibration.formats import load_calibration
+    from mocapd.calibration.sync import estimate_offset
+    from mocapd.daemon.errors import ConfigError
+
+    tracks, sizes, calib = _tracks(args.inputs)
+    if args.calib:
+        calib = load_calibration(args.calib)
+    if not calib:
+        raise ConfigError("--calib: a calibration is needed (the views are compared through it)")
+    names = list(tracks)
+    if len(names) < 2:
+        raise ConfigError(f"two cameras or more are needed (got {names or 'none'} with keypoints)")
+    unknown = [n for n in names if n not in calib]
+    if unknown:
+        raise ConfigError(f"camera(s) {unknown} not in the calibration (it has {sorted(calib)})")
+    ref = args.ref or names[0]
+    if ref not in tracks:
+        raise ConfigError(f"--ref {ref!r}: no keypoints of that camera (have {names})")
+    cams = {n: (calib[n].for_image_size(sizes[n]) if sizes.get(n) and tuple(sizes[n]) != calib[n].size_wh
+                else calib[n]) for n in names}
+    print(f"offsets against {ref} (add to each camera's frame times: [[cameras]] time_offset_ms)")
+    # (span: how far apart the offsets scoring within 1 % of the best lie; 0: sharper than a frame)
+    print(f"  {'camera':<12} {'offset ms':>10} {'span ms':>8} {'residual px':>12} {'frames':>7}")
+    bad, lines = [], []
+    for n in names:
+        if n == ref:
+            continue
+        r = estimate_offset(cams[ref], tracks[ref], cams[n], tracks[n], max_offset_s=args.max_offset_s,
+                            min_conf=args.min_conf)
+        note = "" if r.reliable else "  not determined"
+        print(f"  {n:<12} {r.offset_ms:>10.1f} {r.ambiguity_ms:>8.1f} {r.residual_px:>12.1f} {r.frames:>7d}{note}")
+        if r.reliable:
+            lines.append(f"# [[cameras]] name = {n!r}\ntime_offset_ms = {r.offset_ms:.1f}")
+        else:
+            bad.append(n)
+    if lines:
+        print("\n" + "\n".join(lines))
+    if bad:
+        print(f"\nno offset for {', '.join(bad)}: the offsets within 1 % of the best span more than "
+              "two frames (the person hardly moved, or the views share too few keypoints); record a longer take "
+              "with clear movement")
+        return 1
+    return 0

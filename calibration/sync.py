@@ -1,0 +1,162 @@
+"""Time offsets between cameras recorded without a shared clock, from the person's 2D keypoints.
+
+Videos from separate devices (phones, webcams recorded one by one) start at different moments,
+so frame k of one is not frame k of another, and a replay on one timeline triangulates
+different instants. With the rig calibrated, the right offset is the one at which the two
+views agree through the calibration: a keypoint seen by the reference camera at time τ and by
+the other camera at the same instant lies on the epipolar line of the first. For each
+candidate offset the other camera's keypoints are interpolated to the reference's frame times
+(between the two frames that bracket each, as the pipeline aligns a set's views) and scored by
+the symmetric epipolar distance in pixels; the offset is the minimum of the per-frame median
+distance, averaged over the frames both saw: scored at the offsets (within ``±max_offset_s``)
+that put the reference's frame times on the other camera's own frames (one frame period
+apart), then refined between the best one's neighbours by the parabola through the three
+scores. (Scored between frames, an interpolated keypoint is the mean of two detections, less
+noisy than one, and the minimum drifted half a frame: -8 ms both ways between two views on
+the Pose2Sim demo.) A person who
+stands still gives every offset the same score: ``ambiguity_ms`` is the span of the offsets
+scored within :data:`NEAR_BEST` of the best one, how sharply the offset is determined; an
+estimate is not to be trusted when it spans more than :data:`MAX_AMBIGUITY_PERIODS` frame
+periods or fewer than :data:`MIN_FRAMES` frames were scored.
+
+Sign: ``offset_ms`` is what to add to the other camera's frame times to put them on the
+reference camera's clock, which is ``[[cameras]] time_offset_ms`` (a camera whose recording
+started 2 s before the reference's sees each moment 2 s later in its file: -2000 ms).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from mocapd.calibration.camera import CameraModel
+
+#: scores within this fraction of the best are as good as it (the detector's own noise)
+NEAR_BEST = 0.01
+#: an estimate whose near-best offsets span more frame periods than this is not trusted (the
+#: person hardly moved, or the views share too few keypoints)
+MAX_AMBIGUITY_PERIODS = 2.0
+#: frames the two views must share at the best offset
+MIN_FRAMES = 10
+#: keypoints a frame must share to be scored
+MIN_KEYPOINTS = 6
+#: two frames of one camera farther apart than this are not interpolated between
+MAX_GAP_S = 0.1
+
+
+class Track(NamedTuple):
+    """One camera's 2D keypoints over time: t_ns (T,), uv_px (T, N, 2), conf (T, N)."""
+
+    t_ns: np.ndarray
+    uv_px: np.ndarray
+    conf: np.ndarray
+
+
+class SyncResult(NamedTuple):
+    offset_ms: float  # add to the camera's frame times to put them on the reference's clock
+    residual_px: float  # mean per-frame median epipolar distance at the offset
+    frames: int  # frames scored at the offset
+    ambiguity_ms: float  # the span of the offsets scored within NEAR_BEST of the best
+    period_ms: float  # the camera's frame period (the grid's step)
+
+    @property
+    def reliable(self) -> bool:
+        return (self.frames >= MIN_FRAMES and np.isfinite(self.offset_ms)
+                and self.ambiguity_ms <= MAX_AMBIGUITY_PERIODS * self.period_ms)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def essential(ref: CameraModel, cam: CameraModel) -> np.ndarray:
+    """E with x_camᵀ E x_ref = 0 for normalised coordinates of one world point."""
+    R = cam.R @ ref.R.T
+    t = cam.t - R @ ref.t
+    return _skew(t) @ R
+
+
+def _normalised(cam: CameraModel, tr: Track, min_conf: float):
+    uv = np.asarray(tr.uv_px, np.float64)
+    ok = (np.asarray(tr.conf, np.float64) >= min_conf) & np.isfinite(uv).all(-1)
+    xn = np.full(uv.shape, np.nan)
+    if ok.any():
+        xn[ok] = cam.undistort_points(uv[ok])
+    return xn, ok
+
+
+def _interpolate(t_ns: np.ndarray, xn: np.ndarray, ok: np.ndarray, at_ns: np.ndarray, max_gap_ns: float):
+    """(M, N, 2) the track's keypoints at ``at_ns`` between the two frames bracketing each
+    (NaN where a frame did not see one, or the two are more than ``max_gap_ns`` apart)."""
+    i = np.searchsorted(t_ns, at_ns, side="right") - 1
+    inside = (i >= 0) & (i < len(t_ns) - 1)
+    i = np.clip(i, 0, max(len(t_ns) - 2, 0))
+    t0, t1 = t_ns[i], t_ns[np.minimum(i + 1, len(t_ns) - 1)]
+    span = (t1 - t0).astype(np.float64)
+    inside &= (span > 0) & (span <= max_gap_ns)
+    w = np.where(inside, (at_ns - t0) / np.where(span > 0, span, 1.0), 0.0)[:, None, None]
+    j = np.minimum(i + 1, len(t_ns) - 1)
+    out = (1.0 - w) * xn[i] + w * xn[j]
+    good = inside[:, None] & ok[i] & ok[j]
+    return np.where(good[..., None], out, np.nan)
+
+
+def _score(E: np.ndarray, f_ref: float, f_cam: float, x_ref: np.ndarray, x_cam: np.ndarray):
+    """(mean of the per-frame median symmetric epipolar distance in pixels, frames scored)."""
+    a = np.concatenate([x_ref, np.ones(x_ref.shape[:-1] + (1,))], axis=-1)
+    b = np.concatenate([x_cam, np.ones(x_cam.shape[:-1] + (1,))], axis=-1)
+    la = a @ E.T  # lines in the camera's image: E x_ref
+    lb = b @ E  # lines in the reference's image: Eᵀ x_cam
+    num = np.abs(np.sum(b * la, axis=-1))
+    d = 0.5 * (f_cam * num / np.hypot(la[..., 0], la[..., 1]) + f_ref * num / np.hypot(lb[..., 0], lb[..., 1]))
+    valid = np.isfinite(d)
+    use = valid.sum(axis=1) >= MIN_KEYPOINTS
+    if not use.any():
+        return np.inf, 0
+    med = np.nanmedian(np.where(valid[use], d[use], np.nan), axis=1)
+    return float(np.mean(med)), int(use.sum())
+
+
+def estimate_offset(ref: CameraModel, ref_track: Track, cam: CameraModel, track: Track, *,
+                    max_offset_s: float = 2.0, min_conf: float = 0.5) -> SyncResult:
+    """The time offset of ``track``'s camera against ``ref_track``'s (see the module)."""
+    t_r = np.asarray(ref_track.t_ns, np.int64)
+    t_c = np.asarray(track.t_ns, np.int64)
+    for name, t in (("reference", t_r), ("camera", t_c)):
+        if t.ndim != 1 or len(t) < 2 or np.any(np.diff(t) <= 0):
+            raise ValueError(f"sync: the {name}'s frame times must be at least two, increasing")
+    x_r, ok_r = _normalised(ref, ref_track, min_conf)
+    x_c, ok_c = _normalised(cam, track, min_conf)
+    x_r = np.where(ok_r[..., None], x_r, np.nan)
+    E = essential(ref, cam)
+    f_r, f_c = float(np.mean(np.diag(ref.K)[:2])), float(np.mean(np.diag(cam.K)[:2]))
+    gap = MAX_GAP_S * 1e9
+
+    def score(off_ns: float):
+        return _score(E, f_r, f_c, x_r, _interpolate(t_c, x_c, ok_c, t_r - off_ns, gap))
+
+    # candidates where the reference's frame times fall on the camera's own frames (its frame
+    # period apart): an interpolated keypoint is the mean of two detections, less noisy than
+    # one, so scoring between frames would favour offsets half a frame off; the minimum is
+    # then refined between its two neighbours by the parabola through the three scores
+    step = float(np.median(np.diff(t_c)))
+    base = float(t_r[0] - t_c[0])
+    k = np.arange(np.floor((-max_offset_s * 1e9 - base) / step), np.ceil((max_offset_s * 1e9 - base) / step) + 1)
+    grid = base + k * step
+    scored = [score(o) for o in grid]
+    costs = np.array([c for c, n in scored])
+    frames = np.array([n for c, n in scored])
+    costs = np.where(frames >= MIN_FRAMES, costs, np.inf)
+    if not np.isfinite(costs).any():
+        return SyncResult(float("nan"), float("nan"), int(frames.max(initial=0)), float("inf"), step / 1e6)
+    i = int(np.argmin(costs))
+    off, res, n = grid[i], float(costs[i]), int(frames[i])
+    if 0 < i < len(grid) - 1 and np.isfinite(costs[i - 1]) and np.isfinite(costs[i + 1]):
+        cm, c0, cp = costs[i - 1], costs[i], costs[i + 1]
+        curv = cm - 2 * c0 + cp
+        if curv > 0:
+            off += 0.5 * step * (cm - cp) / curv
+            res = float(c0 - (cm - cp) ** 2 / (8 * curv))
+    near = grid[costs <= costs[i] * (1 + NEAR_BEST)]
+    return SyncResult(off / 1e6, res, n, float(near.max() - near.min()) / 1e6, step / 1e6)

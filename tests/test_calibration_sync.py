@@ -1,0 +1,141 @@
+"""Time offsets of cameras recorded without a shared clock (calibration/sync.py, `mocapd
+calibrate sync`), and time_offset_ms where it is given."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mocapd.calibration.camera import CameraModel
+from mocapd.calibration.sync import Track, estimate_offset
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+FPS = 60.0
+
+
+def _rig():
+    """Two cameras 3 m from the origin, 70 degrees apart around it."""
+    cams = []
+    for name, az in (("a", 0.0), ("b", np.radians(70))):
+        eye = np.array([3.0 * np.sin(az), 1.2, 3.0 * np.cos(az)])
+        cams.append(CameraModel.from_fov(name, (1280, 720), 60.0).look_at(eye, np.array([0.0, 1.0, 0.0])))
+    return cams
+
+
+def _body(t_s: np.ndarray, still: bool = False) -> np.ndarray:
+    """(T, 26, 3) points of a body moving its limbs: each point on its own smooth path."""
+    rng = np.random.default_rng(3)
+    base = rng.uniform([-0.3, 0.1, -0.2], [0.3, 1.8, 0.2], (26, 3))
+    if still:
+        return np.broadcast_to(base, (len(t_s), 26, 3)).copy()
+    amp = rng.uniform(0.05, 0.35, (26, 3))
+    freq = rng.uniform(0.4, 1.6, (26, 3))
+    phase = rng.uniform(0, 2 * np.pi, (26, 3))
+    return base + amp * np.sin(2 * np.pi * freq * t_s[:, None, None] + phase)
+
+
+def _track(cam, t_s, stamps_ns, noise_px=1.0, seed=0, still=False):
+    X = _body(t_s, still)
+    uv = cam.project(X.reshape(-1, 3)).reshape(len(t_s), 26, 2)
+    uv = uv + np.random.default_rng(seed).normal(0, noise_px, uv.shape)
+    return Track(np.asarray(stamps_ns, np.int64), uv, np.full(uv.shape[:2], 0.9))
+
+
+@pytest.mark.parametrize("offset_ms", [37.0, -250.0, 0.0, 8.0])
+def test_a_known_offset_is_found_through_the_calibration(offset_ms):
+    """Camera b's file starts ``offset_ms`` later than a's (so it stamps each moment that much
+    earlier): the offset to add to its frame times comes back within 2 ms, also between
+    frames (8 ms at 60 fps) and with b's frames at another phase."""
+    a, b = _rig()
+    t = np.arange(240) / FPS  # 4 s
+    ta = a_track = _track(a, t, t * 1e9)
+    tb_true = np.arange(240) / FPS + 0.0031  # b's own phase
+    b_track = _track(b, tb_true, (tb_true * 1e9 - offset_ms * 1e6), seed=1)
+    r = estimate_offset(a, ta, b, b_track, max_offset_s=1.0)
+    assert r.reliable and abs(r.offset_ms - offset_ms) < 2.0, r
+    assert r.residual_px < 3.0 and r.frames > 150
+    # the other way round: the opposite offset
+    r2 = estimate_offset(b, b_track, a, a_track, max_offset_s=1.0)
+    assert abs(r2.offset_ms + offset_ms) < 2.0, r2
+
+
+def test_a_person_standing_still_gives_no_offset():
+    a, b = _rig()
+    t = np.arange(240) / FPS
+    r = estimate_offset(a, _track(a, t, t * 1e9, still=True), b, _track(b, t, t * 1e9 + 5e7, seed=1, still=True),
+                        max_offset_s=1.0)
+    assert not r.reliable and r.ambiguity_ms > 2 * 1000 / FPS
+
+
+def test_frame_times_that_do_not_increase_are_refused():
+    a, b = _rig()
+    t = np.arange(20) / FPS
+    good = _track(a, t, t * 1e9)
+    with pytest.raises(ValueError, match="camera's frame times"):
+        estimate_offset(a, good, b, good._replace(t_ns=good.t_ns[::-1].copy()))
+
+
+def test_a_config_refuses_time_offset_ms_on_a_live_camera_naming_the_key():
+    from mocapd.daemon.config import validate_dict
+    from mocapd.daemon.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"cameras\[0\]\.time_offset_ms.*file cameras only"):
+        validate_dict({"cameras": [{"name": "w", "kind": "v4l2", "device": 0, "time_offset_ms": 30.0}]}, "<t>")
+    with pytest.raises(ConfigError, match=r"cameras\[0\]\.time_offset_ms"):
+        validate_dict({"cameras": [{"name": "w", "kind": "fake", "time_offset_ms": float("nan")}]}, "<t>")
+    ok = validate_dict({"cameras": [{"name": "w", "kind": "fake", "time_offset_ms": -47.8}]}, "<t>")
+    assert ok.cameras[0].time_offset_ms == -47.8
+
+
+def test_replay_takes_time_offset_ms_from_the_configs_camera_of_that_name(tmp_path):
+    from mocapd.daemon.config import validate_dict
+    from mocapd.daemon.replay import replay_config
+
+    vids = []
+    for n in ("cam01", "cam03"):
+        (tmp_path / f"{n}.mp4").write_bytes(b"x")
+        vids.append(tmp_path / f"{n}.mp4")
+    base = validate_dict({"cameras": [{"name": "cam03", "kind": "fake", "time_offset_ms": -47.8}]}, "<t>")
+    cams = replay_config(vids, base).cameras
+    assert [(c.name, c.time_offset_ms) for c in cams] == [("cam01", 0.0), ("cam03", -47.8)]
+
+
+def test_on_the_pose2sim_demo_cam03_is_found_three_frames_late(pose2sim_demo, tmp_path, capsys):
+    """The demo's videos are shifted in time (Pose2Sim ships them so, to demonstrate its own
+    synchronisation step): against cam01, cam03 shows each moment ~3 frames (~50 ms) late.
+    Found from the views' own 2D keypoints (`mocapd keypoints`, 100 frames each) through the
+    calibration; a further shift of cam03's frame times by 100 ms moves the estimate by 100 ms;
+    `mocapd calibrate sync` prints the time_offset_ms lines."""
+    from mocapd.calibration.formats import import_qca
+    from mocapd.daemon.cli import main as cli
+
+    root = Path(pose2sim_demo)
+    qca = next(root.rglob("Calib.qca.txt"))
+    npz = {}
+    for n in ("cam01", "cam03"):
+        video = next(root.rglob(f"videos/{n}.mp4"))
+        npz[n] = tmp_path / f"{n}.npz"
+        assert cli(["keypoints", str(video), "--out", str(npz[n]), "--camera-calib", str(qca), "--camera", n,
+                    "--max-frames", "100"]) == 0
+    capsys.readouterr()
+    assert cli(["calibrate", "sync", "--calib", str(qca), str(npz["cam01"]), str(npz["cam03"]),
+                "--max-offset-s", "0.5"]) == 0
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.strip().startswith("cam03"))
+    off = float(line.split()[1])
+    assert -70.0 < off < -30.0, out
+    assert "time_offset_ms = " in out
+
+    cams = import_qca(qca)
+    tracks = {}
+    for n in ("cam01", "cam03"):
+        d = np.load(npz[n])
+        tracks[n] = Track(d["timestamps_ns"], d["kp2d"], d["conf"])
+        cams[n] = cams[n].for_image_size(tuple(int(x) for x in d["size_wh"]))
+    moved = tracks["cam03"]._replace(t_ns=tracks["cam03"].t_ns - 100_000_000)
+    r = estimate_offset(cams["cam01"], tracks["cam01"], cams["cam03"], moved, max_offset_s=0.5)
+    assert r.reliable and abs(r.offset_ms - (off + 100.0)) < 5.0, (r, off)
