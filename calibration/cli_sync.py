@@ -40,15 +40,13 @@ def _tracks(inputs: list[str]):
         from mocapd.drivers.recording import read_recording
 
         rec = read_recording(paths[0], images=False)
-        tracks, sizes = {}, {}
+        tracks = {}
         for name, kps in sorted(rec.keypoints.items()):
             kps = sorted(kps, key=lambda k: k.timestamp_ns)
             if len(kps) >= 2:
                 tracks[name] = Track(np.array([k.timestamp_ns for k in kps], np.int64),
                                      np.stack([k.uv_px for k in kps]), np.stack([k.conf for k in kps]))
-                frames = rec.frames.get(name) or []
-                sizes[name] = frames[0].size_wh if frames else None
-        return tracks, sizes, rec.calibration or None
+        return tracks, _frame_sizes(paths[0], list(tracks)), rec.calibration or None
     tracks, sizes = {}, {}
     for p in paths:
         if p.suffix.lower() != ".npz":
@@ -64,6 +62,22 @@ def _tracks(inputs: list[str]):
             tracks[name] = Track(np.asarray(d["timestamps_ns"], np.int64), uv, np.asarray(d["conf"], np.float64))
             sizes[name] = tuple(int(x) for x in d["size_wh"])
     return tracks, sizes, None
+
+
+def _frame_sizes(path: Path, names: list[str]) -> dict:
+    """Each camera's frame size in a recording, from its first image alone (the keypoints are
+    in those pixels; the calibration may be of another size)."""
+    from mocapd.drivers.recording import decode_image, iter_recording
+
+    sizes: dict = {}
+    for m in iter_recording(path, topics={f"/{n}/image" for n in names}):
+        cam = m.topic.strip("/").split("/")[0]
+        if cam not in sizes:
+            img = decode_image(m.payload)
+            sizes[cam] = (int(img.shape[1]), int(img.shape[0]))
+            if len(sizes) == len(names):
+                break
+    return sizes
 
 
 def main(args) -> int:

@@ -139,3 +139,36 @@ def test_on_the_pose2sim_demo_cam03_is_found_three_frames_late(pose2sim_demo, tm
     moved = tracks["cam03"]._replace(t_ns=tracks["cam03"].t_ns - 100_000_000)
     r = estimate_offset(cams["cam01"], tracks["cam01"], cams["cam03"], moved, max_offset_s=0.5)
     assert r.reliable and abs(r.offset_ms - (off + 100.0)) < 5.0, (r, off)
+
+
+def test_calibrate_sync_reads_a_recordings_keypoints_and_calibration(tmp_path, capsys):
+    """One .mcap: its cameras' 2D keypoints, its calibration, and each camera's frame size
+    from its first image (a calibration of another size is adapted to it); a camera whose
+    offset is not determined (it saw a person standing still) is named, exit 1."""
+    from mocapd.daemon.cli import main as cli
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder
+    from mocapd.fitting.types import Keypoints2p5D
+
+    a, b = _rig()
+    still = CameraModel.from_fov("c", (1280, 720), 60.0).look_at(np.array([-3.0, 1.2, 0.5]), np.array([0, 1.0, 0]))
+    t = np.arange(240) / FPS
+    t0 = 1e9  # (message times are unsigned)
+    tracks = {"a": _track(a, t, t0 + t * 1e9), "b": _track(b, t, t0 + t * 1e9 - 60e6, seed=1),
+              "c": _track(still, t, t0 + t * 1e9, seed=2, still=True)}
+    # b recorded at half the calibration's resolution (its keypoints in those pixels)
+    tracks["b"] = tracks["b"]._replace(uv_px=(tracks["b"].uv_px + 0.5) * 0.5 - 0.5)
+    size = {"a": (720, 1280), "b": (360, 640), "c": (720, 1280)}
+    with McapRecorder(tmp_path / "take.mcap") as rec:
+        rec.write_calibration({"a": a, "b": b, "c": still}, 0)
+        for name, tr in tracks.items():
+            rec.write_frame(Frame(name, np.zeros((*size[name], 3), np.uint8), int(tr.t_ns[0]), seq=0))
+            for i in range(len(tr.t_ns)):
+                rec.write_keypoints(Keypoints2p5D(name, int(tr.t_ns[i]), tr.uv_px[i], np.zeros(26), tr.conf[i]))
+    capsys.readouterr()
+    assert cli(["calibrate", "sync", str(tmp_path / "take.mcap"), "--max-offset-s", "0.5"]) == 1
+    out = capsys.readouterr().out
+    rows = {ln.split()[0]: ln for ln in out.splitlines() if ln.startswith("  ") and ln.split()[0] in "bc"}
+    assert abs(float(rows["b"].split()[1]) - 60.0) < 2.0, out
+    assert "not determined" in rows["c"] and "no offset for c" in out
+    assert "name = 'b'\ntime_offset_ms = 60." in out and "name = 'c'" not in out
