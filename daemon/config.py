@@ -83,9 +83,11 @@ class CameraConfig(Section):
     realtime: bool = Field(True, description="files: replay at recorded timing (false = as fast as possible)")
     loop: bool = Field(False, description="files: start again at the end")
     time_offset_ms: float = Field(0.0, ge=-3_600_000, le=3_600_000, allow_inf_nan=False,
-                                  description="files: shift this camera's frames on the rig's timeline by this "
-                                  "much (recordings of cameras without a shared clock: what `mocapd calibrate "
-                                  "sync` prints; negative = its recording started that much earlier)")
+                                  description="add this to each frame's time (what `mocapd calibrate sync` "
+                                  "prints). Files (recordings without a shared clock): where its frames lie on "
+                                  "the rig's timeline, negative = its recording started that much earlier. "
+                                  "v4l2 / oak: 0 or less, for a camera whose stamps come that much after the "
+                                  "moment its frames show (a slower pipeline than the others')")
     depth: bool = Field(False, description="oak: stereo depth aligned to colour (synthetic: rendered depth)")
     read_timeout_s: float = Field(1.0, gt=0, description="a read that waits longer counts as a failure")
     open_timeout_s: float = Field(5.0, gt=0, description="bounded wait for the device to open")
@@ -871,9 +873,10 @@ def _check_cameras(data: dict, base: Config, probs: _Problems, check_files: bool
         seen.setdefault(c.name, i)
         if c.kind in _CAMERA_FILES and not c.path:
             probs.add(("cameras", i), f"a {c.kind} camera needs a path")
-        if c.time_offset_ms and c.kind in ("v4l2", "oak"):
-            probs.add(("cameras", i, "time_offset_ms"), f"a {c.kind} camera is stamped by its own clock; "
-                      "time_offset_ms shifts file cameras only (recordings without a shared clock)")
+        if c.time_offset_ms > 0 and c.kind in ("v4l2", "oak"):
+            probs.add(("cameras", i, "time_offset_ms"), f"{c.time_offset_ms:g}: a {c.kind} camera's frame shows "
+                      "a moment before its stamp, never after; its time_offset_ms is 0 or less (a stamp that "
+                      "comes late through its pipeline), a file camera's any")
         if c.path and not (c.kind == "synthetic" and c.path in ("open", "toy")) and Path(base.source or "").is_file():
             c = c.model_copy(update={"path": str(base.resolve_path(c.path))})
         out.append(c)

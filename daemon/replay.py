@@ -59,7 +59,7 @@ def add_arguments(p) -> None:
     p.add_argument("inputs", nargs="+", metavar="INPUT",
                    help="video files (one per camera, in calibration order) or one MCAP recording")
     p.add_argument("--config", "-c", metavar="FILE", default=None,
-                   help="config for model, fitting, filter and outputs (its [[cameras]] are replaced by INPUT; one of the same name lends its time_offset_ms)")
+                   help="config for model, fitting, filter and outputs (its [[cameras]] are replaced by INPUT; one of a video's name lends it its time_offset_ms)")
     p.add_argument("--calib", metavar="FILE", default=None,
                    help="calibration (anipose/Pose2Sim TOML or .qca.txt); default: the MCAP's, else the "
                         "config's [rig] calibration, else none")
@@ -144,11 +144,12 @@ def replay_config(inputs: list[str | Path], base: Config | None = None, *, realt
                                   "named by its file's stem): give --names, one per input")
         d["cameras"] = [{"name": n, "kind": "video", "path": str(p), "realtime": realtime,
                          "read_timeout_s": 5.0} for n, p in zip(ns, paths, strict=True)]
-    # a camera of the config by the same name lends its time_offset_ms (recordings without a
-    # shared clock: mocapd calibrate sync)
+    # videos: a camera of the config by the same name lends its time_offset_ms (files without
+    # a shared clock: mocapd calibrate sync). Not to an MCAP's cameras: a recording's frames
+    # are on the rig's clock as recorded (a live camera's offset already in its stamps)
     shift = {c.name: c.time_offset_ms for c in base.cameras if c.time_offset_ms}
     for c in d["cameras"]:
-        if c["name"] in shift:
+        if c["kind"] == "video" and c["name"] in shift:
             c["time_offset_ms"] = shift[c["name"]]
     d["rig"] = {**d["rig"], "calibration": None}
     # (its own cameras: what the base config names on disk is not replay's business)

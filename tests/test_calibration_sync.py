@@ -79,12 +79,16 @@ def test_frame_times_that_do_not_increase_are_refused():
         estimate_offset(a, good, b, good._replace(t_ns=good.t_ns[::-1].copy()))
 
 
-def test_a_config_refuses_time_offset_ms_on_a_live_camera_naming_the_key():
+def test_a_config_refuses_a_live_camera_stamped_before_its_frame_naming_the_key():
+    """A live camera's frame shows a moment before its stamp: its time_offset_ms is 0 or
+    less; a file's may be anything finite."""
     from mocapd.daemon.config import validate_dict
     from mocapd.daemon.errors import ConfigError
 
-    with pytest.raises(ConfigError, match=r"cameras\[0\]\.time_offset_ms.*file cameras only"):
+    with pytest.raises(ConfigError, match=r"cameras\[0\]\.time_offset_ms.*0 or less"):
         validate_dict({"cameras": [{"name": "w", "kind": "v4l2", "device": 0, "time_offset_ms": 30.0}]}, "<t>")
+    live = validate_dict({"cameras": [{"name": "w", "kind": "oak", "time_offset_ms": -12.5}]}, "<t>")
+    assert live.cameras[0].time_offset_ms == -12.5
     with pytest.raises(ConfigError, match=r"cameras\[0\]\.time_offset_ms"):
         validate_dict({"cameras": [{"name": "w", "kind": "fake", "time_offset_ms": float("nan")}]}, "<t>")
     ok = validate_dict({"cameras": [{"name": "w", "kind": "fake", "time_offset_ms": -47.8}]}, "<t>")
@@ -102,6 +106,40 @@ def test_replay_takes_time_offset_ms_from_the_configs_camera_of_that_name(tmp_pa
     base = validate_dict({"cameras": [{"name": "cam03", "kind": "fake", "time_offset_ms": -47.8}]}, "<t>")
     cams = replay_config(vids, base).cameras
     assert [(c.name, c.time_offset_ms) for c in cams] == [("cam01", 0.0), ("cam03", -47.8)]
+    # a recording's cameras are on the rig's clock as recorded: not shifted again
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder
+
+    with McapRecorder(tmp_path / "r.mcap") as rec:
+        rec.write_frame(Frame("cam03", np.zeros((8, 8, 3), np.uint8), 10**9, seq=0))
+    assert [(c.name, c.time_offset_ms) for c in replay_config([tmp_path / "r.mcap"], base).cameras] == [
+        ("cam03", 0.0)]
+
+
+def test_a_live_cameras_time_offset_moves_each_frames_stamp():
+    """A live source (the CameraSource contract): each frame's stamp is the device's plus the
+    offset; the driver's own bookkeeping (stale detection by device time) is untouched."""
+    from mocapd.daemon.config import CameraConfig
+    from mocapd.drivers.cameras.base import CameraSource, RawFrame
+
+    class Live(CameraSource):
+        kind = "v4l2"
+
+        def _open_internal(self):
+            self.n = 0
+
+        def _read_internal(self, timeout):
+            self.n += 1
+            return RawFrame(np.zeros((4, 4, 3), np.uint8), 5_000_000_000 + self.n * 33_000_000, self.n, None, {})
+
+        def _close_internal(self):
+            pass
+
+    got = {}
+    for off in (0.0, -18.5):
+        with Live(CameraConfig(name="w", kind="v4l2", device=0, time_offset_ms=off)) as cam:
+            got[off] = [cam.read(1.0).timestamp_ns for _ in range(3)]
+    assert [a - b for a, b in zip(got[-18.5], got[0.0], strict=True)] == [-18_500_000] * 3
 
 
 def test_on_the_pose2sim_demo_cam03_is_found_three_frames_late(pose2sim_demo, tmp_path, capsys):

@@ -145,6 +145,10 @@ class CameraSource(abc.ABC):
         self._ever_opened = False
         self._closed = False
         self._seq = 0
+        # [[cameras]] time_offset_ms: added to each frame's stamp (a live camera's: 0 or less,
+        # the moment its frames show before their stamps; file sources apply their own on
+        # their timeline, :class:`~mocapd.drivers.cameras.files._TimelineSource`)
+        self._stamp_shift_ns = int(round(float(getattr(cfg, "time_offset_ms", 0.0) or 0.0) * 1e6))
         self._backoff = Backoff(0.05, cfg.reconnect_max_s)
         self._next_attempt = 0.0
         self._failing_since: float | None = None
@@ -377,8 +381,9 @@ class CameraSource(abc.ABC):
         seq = self._seq
         self._seq += 1
         self.stats.frames += 1
-        self.stats.last_frame_ns = int(raw.timestamp_ns)
-        return Frame(camera=self.name, image_bgr=img, timestamp_ns=int(raw.timestamp_ns), seq=seq,
+        ts = int(raw.timestamp_ns) + self._stamp_shift_ns
+        self.stats.last_frame_ns = ts
+        return Frame(camera=self.name, image_bgr=img, timestamp_ns=ts, seq=seq,
                      depth_m=depth, camera_model=model, meta=dict(raw.meta or {}))
 
     def __repr__(self) -> str:

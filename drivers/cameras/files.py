@@ -157,8 +157,9 @@ class _TimelineSource(CameraSource):
         self._late_since: int | None = None  # when this run of skips began (monotonic ns)
         self._started = False  # a first frame was taken (it is never late)
         # [[cameras]] time_offset_ms: where this file's frames lie on the rig's timeline (a
-        # recording of a camera without the others' clock); file time + loop offset + this
-        self._shift_ns = int(round(float(getattr(cfg, "time_offset_ms", 0.0) or 0.0) * 1e6))
+        # recording of a camera without the others' clock): file time + loop offset + this, in
+        # the pacing and the pts too, so not again on the stamp (CameraSource._deliver)
+        self._shift_ns, self._stamp_shift_ns = self._stamp_shift_ns, 0
 
     def join_timeline(self, timeline: Timeline) -> None:
         """Put this source on ``timeline`` (instead of :data:`SHARED`); call after opening and
