@@ -92,11 +92,10 @@ def _interpolate(t_ns: np.ndarray, xn: np.ndarray, ok: np.ndarray, at_ns: np.nda
     i = np.searchsorted(t_ns, at_ns, side="right") - 1
     inside = (i >= 0) & (i < len(t_ns) - 1)
     i = np.clip(i, 0, max(len(t_ns) - 2, 0))
-    t0, t1 = t_ns[i], t_ns[np.minimum(i + 1, len(t_ns) - 1)]
-    span = (t1 - t0).astype(np.float64)
-    inside &= (span > 0) & (span <= max_gap_ns)
-    w = np.where(inside, (at_ns - t0) / np.where(span > 0, span, 1.0), 0.0)[:, None, None]
     j = np.minimum(i + 1, len(t_ns) - 1)
+    span = (t_ns[j] - t_ns[i]).astype(np.float64)
+    inside &= (span > 0) & (span <= max_gap_ns)
+    w = np.where(inside, (at_ns - t_ns[i]) / np.where(span > 0, span, 1.0), 0.0)[:, None, None]
     out = (1.0 - w) * xn[i] + w * xn[j]
     good = inside[:, None] & ok[i] & ok[j]
     return np.where(good[..., None], out, np.nan)
@@ -126,9 +125,8 @@ def estimate_offset(ref: CameraModel, ref_track: Track, cam: CameraModel, track:
     for name, t in (("reference", t_r), ("camera", t_c)):
         if t.ndim != 1 or len(t) < 2 or np.any(np.diff(t) <= 0):
             raise ValueError(f"sync: the {name}'s frame times must be at least two, increasing")
-    x_r, ok_r = _normalised(ref, ref_track, min_conf)
+    x_r, _ = _normalised(ref, ref_track, min_conf)  # (NaN where unseen)
     x_c, ok_c = _normalised(cam, track, min_conf)
-    x_r = np.where(ok_r[..., None], x_r, np.nan)
     E = essential(ref, cam)
     f_r, f_c = float(np.mean(np.diag(ref.K)[:2])), float(np.mean(np.diag(cam.K)[:2]))
     gap = MAX_GAP_S * 1e9
