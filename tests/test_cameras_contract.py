@@ -474,3 +474,36 @@ def test_time_offset_ms_puts_a_files_frames_that_much_later_on_the_rigs_timeline
     for shift in (250.0, -40.0):
         for k in range(2):  # pts and stamp
             assert [a - b for a, b in zip(got[shift][k], got[0.0][k], strict=True)] == [int(shift * 1e6)] * 3
+
+
+def test_a_shifted_file_plays_the_sparse_grid_of_the_rigs_time(tmp_path):
+    """While a timeline plays one frame in SPARSE_STRIDE (a source fell behind), each source
+    delivers the first frame of each slot. A file shifted by time_offset_ms picked its slots
+    in its own file time, so its frames were a shift away from the others' and few sets held
+    it (4-view demo live, cam03 at -47.8 ms: 3 four-view sets in 40 s). Its slots are now in
+    the rig's time: shifted by one frame, it delivers its file frame 3 where the others
+    deliver their frame 2, the same instant."""
+    from mocapd.drivers.cameras import files
+
+    folder = _images(tmp_path / "imgs", 6)
+    period = round(1e9 / FPS)
+    picks = {}
+    for shift_frames in (0, -1):
+        src = _realtime("images", folder, realtime=True, time_offset_ms=shift_frames * 1000 / FPS)
+        try:
+            tl = files.Timeline(time.monotonic_ns() + 10**9)  # (nothing is late by its due time)
+            src.join_timeline(tl)
+            tl.fell_behind(True)
+            assert tl.stride(time.monotonic_ns()) == files.SPARSE_STRIDE == 2
+            src._started = True
+            first = -shift_frames  # the file frame at the rig's time 0
+            src._last_pts_ns = first * period
+            picks[shift_frames] = []
+            for i in range(first + 1, first + 5):  # (each frame read, skipped or not, is the last)
+                if not src._late(i * period):
+                    picks[shift_frames].append(i)
+                src._last_pts_ns = i * period
+        finally:
+            src.close()
+    assert picks[0] == [2, 4]
+    assert picks[-1] == [3, 5]  # file frames 3 and 5: the rig's instants 2 and 4

@@ -212,17 +212,20 @@ class _TimelineSource(CameraSource):
         if not self.cfg.realtime or tl is None or not self._started:
             return False
         now = time.monotonic_ns()
-        pts = pts_ns + self._loop_offset_ns
+        pts = pts_ns + self._loop_offset_ns + self._shift_ns  # (on the rig's timeline)
         period = self._frame_period_ns()
         stride = tl.stride(now)
         # on the sparse grid, the first frame of each slot (stride periods of the timeline) is
         # the slot's: the one before this one (skipped or not, of this pass or the last) shares
         # its slot or not. A regular file's are its every stride-th frame; a recording with
-        # irregular frames, or its next pass at a loop offset off the grid, still has one a slot
+        # irregular frames, or its next pass at a loop offset off the grid, still has one a slot.
+        # A file shifted by time_offset_ms is on the grid of the rig's time, not its own: its
+        # slots' frames are then the others' instants (the grid in its own file time put them a
+        # shift apart, and few sets held it)
         slot = round(pts / period) // stride
-        if stride > 1 and slot == round(self._last_pts_ns / period) // stride:
+        if stride > 1 and slot == round((self._last_pts_ns + self._shift_ns) / period) // stride:
             return True
-        if now - (self._t0 + pts + self._shift_ns) <= stride * period:
+        if now - (self._t0 + pts) <= stride * period:
             self._late_since = None
             return False
         # fell behind on a sparse grid it had kept (a new run of skips): a coarser grid
