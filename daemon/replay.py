@@ -435,12 +435,13 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     errors = pipe.source_errors
     if errors:
         raise MocapError("cannot replay: " + "; ".join(errors.values()))
-    incomplete, skipped, skipped_depth = {}, {}, {}
+    incomplete, skipped, skipped_depth, before_start = {}, {}, {}, {}
     for name, srcs in sources.items():
         notes = [n for s in srcs if (n := getattr(s, "incomplete", None))]
         if notes:
             incomplete[name] = notes[0]
-        for key, counts in (("skipped", skipped), ("skipped_depth", skipped_depth)):
+        for key, counts in (("skipped", skipped), ("skipped_depth", skipped_depth),
+                            ("before_start_skipped", before_start)):
             n_skip = max((getattr(s, key, 0) for s in srcs), default=0)
             if n_skip:
                 counts[name] = n_skip
@@ -453,7 +454,7 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     return ReplayRun(results, [c.name for c in cfg.cameras], wall, pipe.stats(), pipe.metrics.summary(),
                      getattr(pipe, "recording_file", None),
                      {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete,
-                      "skipped": skipped, "skipped_depth": skipped_depth, **timing,
+                      "skipped": skipped, "skipped_depth": skipped_depth, "before_start": before_start, **timing,
                       "gender": getattr(body, "gender", None)},
                      pipe.calibration_in_use())
 
@@ -510,6 +511,9 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         rows.append((f"{name} ended early", note))
     for name, n in run.extra.get("skipped", {}).items():
         rows.append((f"{name} skipped", f"{n} frame(s) that do not decode (named in the log)"))
+    for name, n in run.extra.get("before_start", {}).items():
+        rows.append((f"{name} before start", f"{n} frame(s) before the rig's time 0 skipped (its time_offset_ms: "
+                                             "its recording started before the others')"))
     for name, n in run.extra.get("skipped_depth", {}).items():
         rows.append((f"{name} depth skipped", f"{n} depth image(s) that do not decode, their frames "
                                               "played without depth (named in the log)"))

@@ -458,10 +458,13 @@ def test_sources_open_together_share_a_timeline_without_sync(tmp_path, monkeypat
 def test_time_offset_ms_puts_a_files_frames_that_much_later_on_the_rigs_timeline(tmp_path, kind):
     """[[cameras]] time_offset_ms (recordings without a shared clock, `mocapd calibrate
     sync`): every file-like source's frames carry their file time plus the offset, in their
-    stamp and their pts, on the timeline of the sources beside them."""
+    stamp and their pts, on the timeline of the sources beside them. With a negative one, the
+    frames it puts before the rig's time 0 are skipped and counted (their time would be
+    negative: a recording's message times are unsigned; no other view saw those moments)."""
     path = {"images": lambda: _images(tmp_path / "imgs"), "video": lambda: _video(tmp_path / "v.avi"),
             "mcap": lambda: _mcap(tmp_path / "r.mcap")}.get(kind, lambda: "toy")()
-    got = {}
+    index = "recorded_seq" if kind == "mcap" else "index"
+    got, skipped = {}, {}
     for shift in (0.0, 250.0, -40.0):
         src = open_camera(CameraConfig(name="cam", kind=kind, path=str(path), width=W, height=H, fps=FPS,
                                        realtime=False, time_offset_ms=shift)).open()  # fmt: skip
@@ -470,10 +473,17 @@ def test_time_offset_ms_puts_a_files_frames_that_much_later_on_the_rigs_timeline
             frames = [src.read(1.0) for _ in range(3)]
         finally:
             src.close()
-        got[shift] = ([f.meta["pts_ns"] for f in frames], [f.timestamp_ns - epoch for f in frames])
+        got[shift] = {f.meta[index]: (f.meta["pts_ns"], f.timestamp_ns - epoch) for f in frames}
+        skipped[shift] = src.before_start_skipped
+    first = int(np.ceil(40e-3 * FPS))  # the first frame at or after 40 ms of file time
+    assert sorted(got[250.0]) == sorted(got[0.0]) == [0, 1, 2] and sorted(got[-40.0]) == [first, first + 1,
+                                                                                          first + 2]
+    assert skipped == {0.0: 0, 250.0: 0, -40.0: first}
     for shift in (250.0, -40.0):
-        for k in range(2):  # pts and stamp
-            assert [a - b for a, b in zip(got[shift][k], got[0.0][k], strict=True)] == [int(shift * 1e6)] * 3
+        for k, (pts, stamp) in got[shift].items():
+            if k in got[0.0]:
+                assert (pts - got[0.0][k][0], stamp - got[0.0][k][1]) == (int(shift * 1e6),) * 2
+            assert pts == stamp >= 0
 
 
 def test_a_shifted_file_plays_the_sparse_grid_of_the_rigs_time(tmp_path):

@@ -975,3 +975,13 @@ def test_replay_outputs_must_not_be_its_config_or_calibration(tmp_path, capsys):
         assert cli_main(["replay", str(tmp_path / "a.mp4"), "-c", str(cfg), "--calib", str(calib), *outs]) == 2
         assert f"{flag} {target}: is one of the inputs" in capsys.readouterr().err
     assert cfg.read_text() == "[fitting]\niters = 1\n" and calib.read_text() == ""
+
+
+def test_the_replay_summary_counts_the_frames_a_time_offset_put_before_the_rigs_start():
+    from mocapd.daemon.replay import ReplayRun, summary_rows
+
+    run = ReplayRun([_row(i + 1, 0) for i in range(3)], ["cam01", "cam03"], 3.0, {}, {},
+                    extra={"before_start": {"cam03": 3}})
+    got = dict(summary_rows(run))
+    assert got["cam03 before start"].startswith("3 frame(s) before the rig's time 0 skipped")
+    assert "cam01 before start" not in got

@@ -894,3 +894,39 @@ def test_replay_preview_on_a_taken_port_is_a_clear_error_before_the_replay(tmp_p
     err = capsys.readouterr().err
     assert rc == 2 and f"127.0.0.1:{port}" in err and "[preview] port" in err and "Traceback" not in err
     assert not started
+
+
+def test_a_replay_with_a_negative_time_offset_skips_and_counts_the_frames_before_the_rigs_start(tmp_path):
+    """A video lent ``time_offset_ms = -50`` by the config's camera of its name starts 50 ms
+    earlier on the rig's timeline: its frames before 0 would have negative times (a recording's
+    message times are unsigned: the demo with cam03 at -47.8 ms failed to record them), so they
+    are skipped, counted per camera and named in the summary; the rest is replayed."""
+    import cv2
+
+    from mocapd.daemon.config import validate_dict
+    from mocapd.daemon.replay import summary_rows
+
+    vids = []
+    for n in ("cam0", "cam1"):
+        p = tmp_path / f"{n}.avi"
+        w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (64, 48))
+        for i in range(12):
+            w.write(np.full((48, 64, 3), 10 * i, np.uint8))
+        w.release()
+        vids.append(p)
+    base = validate_dict({"cameras": [{"name": "cam1", "kind": "fake", "time_offset_ms": -50.0}],
+                          "metrics": {"enabled": False}, "preview": {"enabled": False}}, "<t>")
+    cfg = replay_config(vids, base, outputs=False)
+    assert [c.time_offset_ms for c in cfg.cameras] == [0.0, -50.0]
+    comp = _real_video_components(FakeRig())
+    comp.make_recorder = pytest.importorskip("mocapd.drivers.recording").McapRecorder
+    run, err = _in_thread(lambda: run_replay(cfg, fast=True, calibration=calibration_for(["cam0", "cam1"]),
+                                             components=comp, out_recording=tmp_path / "r.mcap"), 60)
+    assert err is None, err
+    from mocapd.drivers.recording import read_recording
+
+    rec = read_recording(tmp_path / "r.mcap", images=False)  # (every frame recorded, none lost to its time)
+    assert rec.complete and sorted(rec.keypoints) == ["cam0", "cam1"] and len(rec.keypoints["cam1"]) == 11
+    assert run.extra["before_start"] == {"cam1": 1}  # (frames at 0 and 50 ms: the first lands at -50)
+    assert dict(summary_rows(run))["cam1 before start"].startswith("1 frame(s) before the rig's time 0")
+    assert len(run.results) >= 11

@@ -154,6 +154,9 @@ class _TimelineSource(CameraSource):
         self.loops = 0
         #: frames skipped undecoded in realtime play, being past their time (see the module)
         self.late_skipped = 0
+        #: frames skipped for lying before the rig's time 0 (a negative time_offset_ms: this
+        #: recording started before the others, and no other view saw those moments)
+        self.before_start_skipped = 0
         self._late_since: int | None = None  # when this run of skips began (monotonic ns)
         self._started = False  # a first frame was taken (it is never late)
         # [[cameras]] time_offset_ms: where this file's frames lie on the rig's timeline (a
@@ -260,8 +263,14 @@ class _TimelineSource(CameraSource):
     def _read_internal(self, timeout: float) -> RawFrame | None:
         if self._pending is None:
             img, pts, meta = self._next_wrapped()
-            while img is None:  # past its time: a camera would have dropped it
-                self.late_skipped += 1
+            while img is None or pts + self._shift_ns < 0:
+                if img is None:  # past its time: a camera would have dropped it
+                    self.late_skipped += 1
+                else:  # before the rig's start: its time would be negative (recordings, data time)
+                    self.before_start_skipped += 1
+                    if self.before_start_skipped == 1:
+                        log.info("camera %s: its frames before the rig's time 0 are skipped (time_offset_ms %g: "
+                                 "its recording started before the others')", self.name, self.cfg.time_offset_ms)
                 img, pts, meta = self._next_wrapped()
             self._started = True
             pts += self._shift_ns  # (on the rig's timeline)
