@@ -263,10 +263,11 @@ class _TimelineSource(CameraSource):
     def _read_internal(self, timeout: float) -> RawFrame | None:
         if self._pending is None:
             img, pts, meta = self._next_wrapped()
-            while img is None or pts + self._shift_ns < 0:
+            while img is None or (self._shift_ns < 0 and pts + self._shift_ns < 0):
                 if img is None:  # past its time: a camera would have dropped it
                     self.late_skipped += 1
-                else:  # before the rig's start: its time would be negative (recordings, data time)
+                else:  # put before the rig's start by its offset: a negative time, which a recording
+                    # cannot hold (its message and payload times are unsigned)
                     self.before_start_skipped += 1
                     if self.before_start_skipped == 1:
                         log.info("camera %s: its frames before the rig's time 0 are skipped (time_offset_ms %g: "
