@@ -339,6 +339,7 @@ class McapRecorder:
         self.start_monotonic_ns: int | None = None if start_ns is None else int(start_ns)
         self._extra_meta = dict(metadata or {})
         self._meta_written = False
+        self._clamped = 0  # messages before time 0, recorded at 0 (_add_locked)
         self._last_ns: int | None = None  # the latest message time written
         self._untimed_calibration: dict | None = None  # written with the first message's time
         self._schemas: dict[str, int] = {}
@@ -402,6 +403,16 @@ class McapRecorder:
             self._add_locked(topic, schema, data, t_ns)
 
     def _add_locked(self, topic: str, schema: str, data: bytes, t_ns: int) -> None:
+        if int(t_ns) < 0:
+            # MCAP times are unsigned: handed on, one such message made the writer's close fail
+            # and the whole file was lost (replaying a take whose camera's first frame was
+            # captured just before the take's start, which that camera's pts count back from).
+            # It is recorded at 0, as its payload's time already is (_time)
+            if not self._clamped:
+                log.warning("recording %s: messages before time 0 (%s at %.3f s) are recorded at 0",
+                            self.path, topic, int(t_ns) / 1e9)
+            self._clamped += 1
+            t_ns = 0
         try:
             ch = self._channel(topic, schema)
             self._w.add_message(ch, log_time=int(t_ns), data=data, publish_time=int(t_ns))

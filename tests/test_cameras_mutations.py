@@ -1137,6 +1137,22 @@ def test_the_cameras_of_a_recording_replay_with_their_recorded_offset(tmp_path):
     assert [f.meta["pts_ns"] for f in a] == [i * 33_333_333 for i in range(4)]
 
 
+def test_a_replay_of_such_a_take_records_every_frame(tmp_path):
+    """B's first frame lies 10 ms before the take's start, so a lossless replay stamps it -10 ms:
+    handed to the MCAP writer (unsigned times) it made the close fail and the replay's whole
+    recording was lost (a footer-less file, no message). It is recorded at 0, as its payload's
+    time already was, with a warning, and every frame of both cameras is there."""
+    from mocapd.daemon.replay import replay_config, run_replay
+    from mocapd.drivers.recording import read_recording
+
+    path = tmp_path / "ab.mcap"
+    _two_camera_take(path)
+    run_replay(replay_config([path], outputs=False), fast=True, out_recording=tmp_path / "out.mcap")
+    r = read_recording(tmp_path / "out.mcap")
+    assert r.complete and {k: len(v) for k, v in r.frames.items()} == {"A": 4, "B": 4}
+    assert [f.timestamp_ns for f in r.frames["B"]][:2] == [0, 23_333_333]
+
+
 def test_after_a_damaged_first_chunk_the_frames_keep_their_schema_and_are_read(tmp_path):
     """The first chunk carries the Schema and Channel records; skipped, they come from the
     summary section, and a Channel names its schema by id, so the schemas must be known first:
