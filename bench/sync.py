@@ -4,7 +4,8 @@ views brought to their set's time (``[rig] align_views``, calibration/align.py).
     python bench/sync.py                      # 30 fps rig, half the views half a period late
     python bench/sync.py --step 3 --offset 1  # 20 fps, a third of a period late
 
-The Pose2Sim demo's four views are synchronised at 60 fps. Taking every ``step``-th frame gives
+The Pose2Sim demo's four views are at 60 fps, on one timeline (cam03 runs ~50 ms behind in the
+footage itself, ``mocapd calibrate sync``: the same in every run compared). Taking every ``step``-th frame gives
 a slower rig; cam02 and cam04 then take the frame ``offset`` later than cam01 and cam03, so each
 set holds two views ``offset`` / 60 s after the set's time, as two free-running cameras would.
 Reference: the four views' keypoints of the set's own frame, triangulated. Each set goes through
@@ -21,7 +22,7 @@ the triangulation from that view's detection at the set's own frame.
 ``--replay``: the same rig end to end instead. An MCAP of the demo's frames with cam01/cam03 at
 frames 0, step, 2·step, ... and cam02/cam04 ``offset`` frames later, each at its own time, goes
 through ``mocapd replay`` twice (``[rig] align_views`` on and off); the reference is the
-synchronised 60 fps recording replayed the same way. Compared: the recorded fused 3D keypoints
+60 fps recording as it is, replayed the same way. Compared: the recorded fused 3D keypoints
 of the four-view sets at the same instants. This includes what the offline comparison holds
 fixed: the detector sees other frames before each one (its region follows the person), so the
 same image gives other keypoints run to run, and the keypoint filter runs at the rig's rate.
