@@ -43,20 +43,18 @@ FAST = ("l_wrist", "r_wrist", "l_ankle", "r_ankle")
 
 def detections(out: Path, frames: int):
     """{camera: [(t_ns, uv (26,2), conf (26,))] by frame}, {camera: CameraModel at the frames' size}."""
-    from mocapd.drivers.recording import read_recording
+    from mocapd.drivers.recording import first_frame_sizes, read_recording
 
     rec_path = out / "demo.mcap"
     if not rec_path.exists():
         subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "demo", "--multiview", "--out", str(out),
                         "--no-preview", "--no-video", "--max-frames", str(frames)], check=True,
                        capture_output=True)  # fmt: skip
-    rec = read_recording(rec_path)
+    rec = read_recording(rec_path, images=False)  # (each camera's frame size from its first image alone)
+    sizes = first_frame_sizes(rec_path, sorted(rec.keypoints))
     kps, cams = {}, {}
-    for name, frs in sorted(rec.frames.items()):
-        cam = rec.calibration[name]
-        if frs and frs[0].size_wh != cam.size_wh:
-            cam = cam.for_image_size(frs[0].size_wh)
-        cams[name] = cam
+    for name in sorted(rec.keypoints):
+        cams[name] = rec.calibration[name].for_image_size(sizes[name])
         kps[name] = sorted(((k.timestamp_ns, k.uv_px, k.conf) for k in rec.keypoints.get(name, [])),
                            key=lambda x: x[0])
     n = min(len(v) for v in kps.values())

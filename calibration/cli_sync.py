@@ -37,7 +37,7 @@ def _tracks(inputs: list[str]):
         if not p.is_file():
             raise ConfigError(f"{p}: no such file")
     if len(paths) == 1 and paths[0].suffix.lower() == ".mcap":
-        from mocapd.drivers.recording import read_recording
+        from mocapd.drivers.recording import first_frame_sizes, read_recording
 
         rec = read_recording(paths[0], images=False)
         tracks = {}
@@ -46,7 +46,7 @@ def _tracks(inputs: list[str]):
             if len(kps) >= 2:
                 tracks[name] = Track(np.array([k.timestamp_ns for k in kps], np.int64),
                                      np.stack([k.uv_px for k in kps]), np.stack([k.conf for k in kps]))
-        return tracks, _frame_sizes(paths[0], list(tracks)), rec.calibration or None
+        return tracks, first_frame_sizes(paths[0], list(tracks)), rec.calibration or None
     tracks, sizes = {}, {}
     for p in paths:
         if p.suffix.lower() != ".npz":
@@ -64,25 +64,9 @@ def _tracks(inputs: list[str]):
     return tracks, sizes, None
 
 
-def _frame_sizes(path: Path, names: list[str]) -> dict:
-    """Each camera's frame size in a recording, from its first image alone (the keypoints are
-    in those pixels; the calibration may be of another size)."""
-    from mocapd.drivers.recording import decode_image, iter_recording
-
-    sizes: dict = {}
-    for m in iter_recording(path, topics={f"/{n}/image" for n in names}):
-        cam = m.topic.strip("/").split("/")[0]
-        if cam not in sizes:
-            img = decode_image(m.payload)
-            sizes[cam] = (int(img.shape[1]), int(img.shape[0]))
-            if len(sizes) == len(names):
-                break
-    return sizes
-
-
 def main(args) -> int:
     from mocapd.calibration.formats import load_calibration
-    from mocapd.calibration.sync import estimate_offset
+    from mocapd.calibration.sync import MAX_AMBIGUITY_PERIODS, NEAR_BEST, estimate_offset
     from mocapd.daemon.errors import ConfigError
 
     tracks, sizes, calib = _tracks(args.inputs)
@@ -99,10 +83,9 @@ def main(args) -> int:
     ref = args.ref or names[0]
     if ref not in tracks:
         raise ConfigError(f"--ref {ref!r}: no keypoints of that camera (have {names})")
-    cams = {n: (calib[n].for_image_size(sizes[n]) if sizes.get(n) and tuple(sizes[n]) != calib[n].size_wh
-                else calib[n]) for n in names}
+    cams = {n: calib[n].for_image_size(tuple(sizes[n])) if sizes.get(n) else calib[n] for n in names}
     print(f"offsets against {ref} (add to each camera's frame times: [[cameras]] time_offset_ms)")
-    # (span: how far apart the offsets scoring within 1 % of the best lie; 0: sharper than a frame)
+    # (span: how far apart the offsets scoring within NEAR_BEST of the best lie; 0: sharper than a frame)
     print(f"  {'camera':<12} {'offset ms':>10} {'span ms':>8} {'residual px':>12} {'frames':>7}")
     bad, lines = [], []
     for n in names:
@@ -119,8 +102,8 @@ def main(args) -> int:
     if lines:
         print("\n" + "\n".join(lines))
     if bad:
-        print(f"\nno offset for {', '.join(bad)}: the offsets within 1 % of the best span more than "
-              "two frames (the person hardly moved, or the views share too few keypoints); record a longer take "
+        print(f"\nno offset for {', '.join(bad)}: the offsets within {NEAR_BEST:.0%} of the best span more than "
+              f"{MAX_AMBIGUITY_PERIODS:g} frames (the person hardly moved, or the views share too few keypoints); record a longer take "
               "with clear movement")
         return 1
     return 0

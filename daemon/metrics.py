@@ -100,7 +100,8 @@ class PipelineMetrics:
             buckets=LATENCY_BUCKETS_S, registry=self.registry,
         )
         # how far apart the capture times of one multi-view frame set are (free-running cameras:
-        # up to the grouping's tolerance, half a frame interval; synchronised ones: ~0)
+        # up to the grouping's tolerance, 3/4 of a frame interval with align_views, else half;
+        # synchronised ones: ~0)
         self.set_spread = Histogram(
             "mocapd_set_spread_seconds", "spread of the capture times within a frame set of two or more views",
             buckets=SPREAD_BUCKETS_S, registry=self.registry,

@@ -1712,7 +1712,7 @@ class Pipeline:
             pass
 
     def _triangulate(self, kps: dict[str, Keypoints2p5D], calib: dict, ts: int, seq: int,
-                     frames: dict | None = None) -> Keypoints3D | None:
+                     frames: dict) -> Keypoints3D | None:
         names = list(kps)
         cams = [calib[n] for n in names]
         uv = np.stack([kps[n].uv_px for n in names])
@@ -1728,7 +1728,7 @@ class Pipeline:
             for c, g in zip(*np.nonzero(swapped), strict=True):
                 key = f"{names[c]}:{SWAP_GROUP_NAMES[g]}"
                 self._swaps[key] = self._swaps.get(key, 0) + 1
-        if self._aligner is not None and frames is not None:
+        if self._aligner is not None:
             # (after the swap correction: each view is interpolated between two frames with the
             # same labels; what it keeps is this frame as it was seen, at its own time; never
             # across a change of frame size or a looping file's wrap)

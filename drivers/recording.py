@@ -803,6 +803,21 @@ def iter_recording(path: str | Path, topics: set[str] | None = None) -> _Scanner
     return _Scanner(path, topics)
 
 
+def first_frame_sizes(path: str | Path, names: list[str]) -> dict[str, tuple[int, int]]:
+    """Each camera's frame size (w, h) in a recording, from its first image alone (what a
+    reader of its keypoints needs without decoding every frame; ``read_recording(images=False)``
+    has no frames)."""
+    sizes: dict[str, tuple[int, int]] = {}
+    for m in iter_recording(path, topics={image_topic(n) for n in names}):
+        cam = m.topic.strip("/").split("/")[0]
+        if cam not in sizes:
+            img = decode_image(m.payload)
+            sizes[cam] = (int(img.shape[1]), int(img.shape[0]))
+            if len(sizes) == len(names):
+                break
+    return sizes
+
+
 def iter_records(path: str | Path) -> _Scanner:
     """The file's records as the ``mcap`` library reads them, in file order and
     unparsed: ``Header``, ``Schema``, ``Channel``, ``Message``, ``Metadata`` and
