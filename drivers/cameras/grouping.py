@@ -22,13 +22,14 @@ apart never met within 8 ms, so every set held one view. With ``adaptive`` the t
 follows the frames: ``window_fraction`` of the slowest camera's median frame interval, at most
 ADAPTIVE_MAX_MS. Half (the default: 8.3 ms at 60 fps, 16.7 ms at 30) makes each set take every
 camera's nearest frame, at most half a period apart. But the phases of several cameras fit in
-half a period only when some gap between consecutive phases is half a period or more (four
-cameras at random phases: one time in two, three: three in four), else every set leaves a view
+half a period only when some gap between consecutive phases is half a period or more (computed
+for cameras at random phases: four one time in two, three three in four), else every set leaves a view
 out; and two cameras near half a period apart flip between the two pairings with their
 timestamps' jitter, leaving a view out at each flip. Three quarters (ALIGNED_WINDOW_FRACTION,
 what the pipeline uses when it brings each view to its set's time afterwards,
 calibration/align.py) needs a gap of a quarter period: any phases of four cameras but evenly
-spaced ones, 99.6 % of random phases of five, 85 % of eight; and a pairing, once made, holds
+spaced ones, and (computed, the chance of such a gap) 99.6 % of random phases of five, 85 % of
+eight; and a pairing, once made, holds
 for every phase between a quarter and three quarters of a period (the other camera's frame
 anchors the set when it is first), so jitter no longer flips it.
 """
