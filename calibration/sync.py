@@ -26,11 +26,13 @@ started 2 s before the reference's sees each moment 2 s later in its file: -2000
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import numpy as np
 
 from mocapd.calibration.camera import CameraModel
+from mocapd.fitting.types import LR_GROUPS, N_KP
 
 #: scores within this fraction of the best are as good as it (the detector's own noise)
 NEAR_BEST = 0.01
@@ -39,6 +41,10 @@ NEAR_BEST = 0.01
 MAX_AMBIGUITY_PERIODS = 2.0
 #: frames the two views must share at the best offset
 MIN_FRAMES = 10
+#: an offset is scored only where the views share at least this fraction of the frames they
+#: share at the offset that overlaps most (an offset that leaves a few frames of a short take
+#: in common scores by chance: 11 of 100 frames gave cam02 -> cam03 of the demo 1.47 s)
+MIN_OVERLAP = 0.5
 #: keypoints a frame must share to be scored
 MIN_KEYPOINTS = 6
 #: two frames of one camera farther apart than this are not interpolated between
@@ -101,14 +107,41 @@ def _interpolate(t_ns: np.ndarray, xn: np.ndarray, ok: np.ndarray, at_ns: np.nda
     return np.where(good[..., None], out, np.nan)
 
 
-def _score(E: np.ndarray, f_ref: float, f_cam: float, x_ref: np.ndarray, x_cam: np.ndarray):
-    """(mean of the per-frame median symmetric epipolar distance in pixels, frames scored)."""
+def _epipolar(E: np.ndarray, f_ref: float, f_cam: float, x_ref: np.ndarray, x_cam: np.ndarray) -> np.ndarray:
+    """(M, N) symmetric epipolar distance in pixels of each keypoint (NaN where either is unseen)."""
     a = np.concatenate([x_ref, np.ones(x_ref.shape[:-1] + (1,))], axis=-1)
     b = np.concatenate([x_cam, np.ones(x_cam.shape[:-1] + (1,))], axis=-1)
     la = a @ E.T  # lines in the camera's image: E x_ref
     lb = b @ E  # lines in the reference's image: Eᵀ x_cam
     num = np.abs(np.sum(b * la, axis=-1))
-    d = 0.5 * (f_cam * num / np.hypot(la[..., 0], la[..., 1]) + f_ref * num / np.hypot(lb[..., 0], lb[..., 1]))
+    return 0.5 * (f_cam * num / np.hypot(la[..., 0], la[..., 1]) + f_ref * num / np.hypot(lb[..., 0], lb[..., 1]))
+
+
+def _mirrored() -> np.ndarray:
+    perm = np.arange(N_KP)
+    for group in LR_GROUPS:
+        for left, right in group:
+            perm[left], perm[right] = right, left
+    return perm
+
+
+_MIRROR = _mirrored()
+_GROUP_KPS = [np.array([k for pair in g for k in pair]) for g in LR_GROUPS]
+
+
+def _score(E: np.ndarray, f_ref: float, f_cam: float, x_ref: np.ndarray, x_cam: np.ndarray):
+    """(mean of the per-frame median symmetric epipolar distance in pixels, frames scored).
+    A left/right group (legs, arms, face) the camera's detector labelled the other way round
+    in a frame is scored exchanged back: per frame and group, the labelling whose mean
+    distance is lower (as the fusion undoes such swaps; the Pose2Sim demo's cam02 exchanges
+    its legs and arms for 40 frames, which otherwise outweighs the timing in its scores)."""
+    d = _epipolar(E, f_ref, f_cam, x_ref, x_cam)
+    flip = _epipolar(E, f_ref, f_cam, x_ref, x_cam[:, _MIRROR])
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # (a group unseen in a frame: NaN means)
+        for g in _GROUP_KPS:
+            better = np.nanmean(flip[:, g], axis=1) < np.nanmean(d[:, g], axis=1)
+            d[:, g] = np.where(better[:, None], flip[:, g], d[:, g])
     valid = np.isfinite(d)
     use = valid.sum(axis=1) >= MIN_KEYPOINTS
     if not use.any():
@@ -145,7 +178,7 @@ def estimate_offset(ref: CameraModel, ref_track: Track, cam: CameraModel, track:
     scored = [score(o) for o in grid]
     costs = np.array([c for c, n in scored])
     frames = np.array([n for c, n in scored])
-    costs = np.where(frames >= MIN_FRAMES, costs, np.inf)
+    costs = np.where(frames >= max(MIN_FRAMES, MIN_OVERLAP * frames.max(initial=0)), costs, np.inf)
     if not np.isfinite(costs).any():
         return SyncResult(float("nan"), float("nan"), int(frames.max(initial=0)), float("inf"), step / 1e6)
     i = int(np.argmin(costs))

@@ -52,7 +52,15 @@ from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
 from mocapd.fitting import rotations as rot
 from mocapd.fitting.filters import JumpGate, OneEuroFilter, TrackingState
-from mocapd.fitting.types import HALPE_INDEX, N_KP, BodyPose, Keypoints2p5D, Keypoints3D
+from mocapd.fitting.types import (
+    HALPE_INDEX,
+    LR_GROUP_NAMES,
+    LR_GROUPS,
+    N_KP,
+    BodyPose,
+    Keypoints2p5D,
+    Keypoints3D,
+)
 
 log = logging.getLogger(__name__)
 
@@ -81,11 +89,10 @@ _PERSON_REQUEST_IDS = itertools.count(1)
 # ------------------------------------------------------------------ components
 # left/right pairs a 2D detector can exchange in one view, checked as groups before
 # triangulation (calibration.triangulate.correct_swaps)
-SWAP_GROUP_NAMES = ("legs", "arms", "face")
+SWAP_GROUP_NAMES = LR_GROUP_NAMES
+SWAP_GROUPS = LR_GROUPS
 # the previous frame set's fused keypoints help decide a swap when they are this recent
 SWAP_PRIOR_MAX_NS = 100_000_000
-SWAP_GROUPS = [[(HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for n in parts] for parts in (
-    ("hip", "knee", "ankle", "big_toe", "small_toe", "heel"), ("shoulder", "elbow", "wrist"), ("eye", "ear"))]
 # with two views and no prior the body's handedness names the wrong view (correct_swaps' anatomy)
 SWAP_ANATOMY = {"nose": HALPE_INDEX["nose"], **{
     key: (HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for key, n in (

@@ -19,6 +19,11 @@ HALPE_26 = (
 )  # fmt: skip
 N_KP = 26
 HALPE_INDEX = {n: i for i, n in enumerate(HALPE_26)}
+# left/right keypoint pairs that a 2D detector can exchange in one view, as the groups it
+# exchanges together (the fusion's swap correction; calibrate sync's scoring)
+LR_GROUP_NAMES = ("legs", "arms", "face")
+LR_GROUPS = [[(HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for n in parts] for parts in (
+    ("hip", "knee", "ankle", "big_toe", "small_toe", "heel"), ("shoulder", "elbow", "wrist"), ("eye", "ear"))]
 # Bones of the Halpe skeleton for drawing: (parent, child) keypoint indices.
 HALPE_BONES = (
     (17, 18), (18, 19), (0, 18), (0, 1), (0, 2), (1, 3), (2, 4),

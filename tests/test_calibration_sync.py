@@ -17,12 +17,12 @@ sys.path.insert(0, str(Path(__file__).parent))
 FPS = 60.0
 
 
-def _rig():
+def _rig(size=(1280, 720)):
     """Two cameras 3 m from the origin, 70 degrees apart around it."""
     cams = []
     for name, az in (("a", 0.0), ("b", np.radians(70))):
         eye = np.array([3.0 * np.sin(az), 1.2, 3.0 * np.cos(az)])
-        cams.append(CameraModel.from_fov(name, (1280, 720), 60.0).look_at(eye, np.array([0.0, 1.0, 0.0])))
+        cams.append(CameraModel.from_fov(name, size, 60.0).look_at(eye, np.array([0.0, 1.0, 0.0])))
     return cams
 
 
@@ -210,3 +210,43 @@ def test_calibrate_sync_reads_a_recordings_keypoints_and_calibration(tmp_path, c
     assert abs(float(rows["b"].split()[1]) - 60.0) < 2.0, out
     assert "not determined" in rows["c"] and "no offset for c" in out
     assert "name = 'b'\ntime_offset_ms = 60." in out and "name = 'c'" not in out
+
+
+
+def _exchanged(uv: np.ndarray, frames: slice) -> np.ndarray:
+    """uv with the legs and arms of ``frames`` labelled the other way round (a detector's swap)."""
+    from mocapd.fitting.types import LR_GROUPS
+
+    out = uv.copy()
+    for group in LR_GROUPS[:2]:
+        for left, right in group:
+            out[frames, left], out[frames, right] = uv[frames, right], uv[frames, left]
+    return out
+
+
+def test_a_view_whose_detector_exchanges_left_and_right_is_still_timed():
+    """Camera b labels the legs and arms the other way round in 100 of its 240 frames (the
+    Pose2Sim demo's cam02 does so for 40 frames): each frame's groups are scored the way
+    round that fits, and the offset comes back within 2 ms."""
+    a, b = _rig()
+    t = np.arange(240) / FPS
+    ta = _track(a, t, t * 1e9)
+    tb = _track(b, t, t * 1e9 - 37e6, seed=1)
+    tb = tb._replace(uv_px=_exchanged(tb.uv_px, slice(60, 160)))
+    r = estimate_offset(a, ta, b, tb, max_offset_s=1.0)
+    assert r.reliable and abs(r.offset_ms - 37.0) < 2.0, r
+    assert r.residual_px < 3.0
+
+
+def test_an_offset_that_leaves_few_frames_in_common_is_not_scored():
+    """Of a short take, the last 12 frames of b happen to match a's first 12 exactly (at an
+    offset of ~1.4 s), while at the true offset (+20 ms) every frame matches within the
+    detector's noise: the offset that overlaps 12 of 90 frames is not scored."""
+    a, b = _rig()
+    t = np.arange(90) / FPS
+    ta = _track(a, t, t * 1e9, noise_px=0.0)
+    tb = _track(b, t, t * 1e9 - 20e6, seed=1, noise_px=2.0)
+    lag = 78  # b's frames 78.. show a's frames 0..11
+    tb.uv_px[lag:] = _track(b, t[:12], t[:12] * 1e9, noise_px=0.0).uv_px
+    r = estimate_offset(a, ta, b, tb, max_offset_s=2.0)
+    assert r.reliable and abs(r.offset_ms - 20.0) < 3.0 and r.frames > 45, r
