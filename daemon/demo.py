@@ -16,6 +16,7 @@ fakes a part of the path.
 
 from __future__ import annotations
 
+import argparse
 import importlib
 import logging
 import sys
@@ -57,6 +58,9 @@ def add_arguments(p) -> None:
     p.add_argument("--views", default=None,
                    help="comma-separated subset of the views (cam01..cam04), with the shipped calibration; "
                         "e.g. cam01,cam02,cam03 keeps cam04 out of the realtime path (a held-out view)")
+    p.add_argument("--sync", action=argparse.BooleanOptionalAction, default=None,
+                   help="several views: find their time offsets from the person first (replay --sync; "
+                        "default: on with several views)")
     p.add_argument("--config", "-c", default=None,
                    help="config for model, fitting and filter (default: the shipped one); outputs are the demo's")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
@@ -329,6 +333,17 @@ def main(args) -> int:
     save_calibration(calib, out / "calibration.toml", {"source": DEMO_CALIBRATION_SOURCE})
     if not args.realtime:
         cfg = cfg.model_copy(update={"cameras": [c.model_copy(update={"realtime": False}) for c in cfg.cameras]})
+    synced = None
+    sync = getattr(args, "sync", None)
+    if multiview and sync is not False:
+        from mocapd.daemon.replay import SYNC_FRAMES, sync_pass
+
+        print(f"finding the views' time offsets from the person ({len(used)} views, the first "
+              f"{args.max_frames or SYNC_FRAMES} frame sets) ...", flush=True)
+        cfg, synced = sync_pass(cfg, calib, frames=args.max_frames or SYNC_FRAMES)
+    elif sync:
+        print("mocapd demo: --sync needs several views (--multiview or --views)", file=sys.stderr)
+        return 2
     from mocapd.daemon.preview import serve_for_cli
 
     with serve_for_cli(cfg.preview, enabled=not args.no_preview, optional=True) as preview:
@@ -340,7 +355,7 @@ def main(args) -> int:
         raise MocapError("the demo processed no frame")
     poses = save_npz_deterministic(out / "poses.npz", results_to_arrays(run.results, run.cameras,
                                                                         gender=run.extra.get("gender")))
-    rows = summary_rows(run)
+    rows = summary_rows(run) + (synced.rows() if synced else [])
     if not args.no_video:
         body = load_body_model(cfg.fitting.body)
         info = render_overlay(used[0], run, names[0], body, out / "overlay.mp4", out / "contact_sheet.png")

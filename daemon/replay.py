@@ -53,6 +53,8 @@ from mocapd.fitting.types import N_KP
 log = logging.getLogger("mocapd.replay")
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+#: frame sets the --sync pass looks at by default (10 s at 60 fps)
+SYNC_FRAMES = 600
 
 
 def add_arguments(p) -> None:
@@ -76,6 +78,14 @@ def add_arguments(p) -> None:
                    help="stop after this many frames per camera (--fast: that many frame sets; --realtime: "
                         "that many read, of which the live pipeline may drop some)")
     p.add_argument("--no-outputs", action="store_true", help="ignore the config's [[outputs]]")
+    p.add_argument("--sync", action="store_true",
+                   help="videos without a shared clock: find each one's time offset from the person first "
+                        "(a pass over the first --sync-frames frame sets, as `calibrate sync`), then replay "
+                        "with those offsets")
+    p.add_argument("--sync-frames", type=int, default=SYNC_FRAMES, metavar="N",
+                   help=f"frame sets the --sync pass looks at (default {SYNC_FRAMES})")
+    p.add_argument("--sync-ref", default=None, metavar="CAMERA",
+                   help="the camera --sync times the others against (default: the first)")
     p.add_argument("--preview", action="store_true", help="serve the live preview page while replaying")
 
 
@@ -459,6 +469,106 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
                      pipe.calibration_in_use())
 
 
+# ------------------------------------------------------------------ --sync
+def tracks_from_results(results: list[FrameResult], cameras: list[str]) -> dict:
+    """{camera: calibration.sync.Track} of each camera's 2D keypoints at its own frame times
+    (a frame in several sets counted once; cameras with fewer than two frames left out)."""
+    from mocapd.calibration.sync import Track
+
+    seen: dict[str, dict[int, object]] = {c: {} for c in cameras}
+    for r in results:
+        for c in cameras:
+            kp = r.keypoints.get(c)
+            if kp is not None:
+                seen[c].setdefault(int(kp.timestamp_ns), kp)
+    tracks = {}
+    for c, by_t in seen.items():
+        if len(by_t) >= 2:
+            ts = sorted(by_t)
+            tracks[c] = Track(np.array(ts, np.int64), np.stack([by_t[t].uv_px for t in ts]).astype(np.float64),
+                              np.stack([by_t[t].conf for t in ts]).astype(np.float64))
+    return tracks
+
+
+@dataclass
+class SyncPass:
+    """What :func:`sync_pass` found: ``results`` {camera: SyncResult} against ``ref`` (the
+    offsets of the pass's own timeline, which had the config's ``lent`` offsets), ``applied``
+    {camera: the time_offset_ms the replay then uses}."""
+
+    ref: str
+    results: dict
+    lent: dict
+    applied: dict
+    frames: int
+
+    def rows(self) -> list[tuple[str, str]]:
+        out = []
+        for n, r in self.results.items():
+            if r.reliable:
+                out.append((f"{n} time offset", f"{self.applied[n]:+.1f} ms against {self.ref} (found from the "
+                                                f"person: span {r.ambiguity_ms:.1f} ms, {r.residual_px:.1f} px "
+                                                f"epipolar, {r.frames} frames)"))
+            else:
+                out.append((f"{n} time offset", f"not determined ({r.frames} frames; the person hardly moved or the "
+                                                f"views share too few keypoints): {self.applied[n]:+.1f} ms kept"))
+        return out
+
+
+def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAMES, ref: str | None = None,
+              components: Components | None = None) -> tuple[Config, SyncPass]:
+    """``replay --sync``: the videos' time offsets found from the person (as ``mocapd
+    calibrate sync`` does on their 2D keypoints), by a first pass over ``frames`` frame sets
+    without outputs; returns ``cfg`` with each camera's ``time_offset_ms`` set to what it
+    found (added to what the config lent it, the pass's own timeline), and what was found. A
+    camera whose offset is not determined keeps its offset (the summary says so). Raises
+    ConfigError when the inputs cannot be synchronised this way: not videos, one camera, no
+    calibration, an unknown ``ref``."""
+    from mocapd.calibration.sync import estimate_offset
+
+    names = [c.name for c in cfg.cameras]
+    if any(c.kind != "video" for c in cfg.cameras):
+        raise ConfigError("--sync: for video inputs (a recording's cameras are on the rig's clock as recorded)")
+    if len(names) < 2:
+        raise ConfigError("--sync: two videos or more are needed (the views are timed against each other)")
+    if not calibration:
+        raise ConfigError("--sync: a calibration is needed (--calib, or the config's [rig] calibration): the "
+                          "views are compared through it")
+    ref = ref or names[0]
+    if ref not in names:
+        raise ConfigError(f"--sync-ref {ref!r}: not one of the inputs ({', '.join(names)})")
+    if frames < 2:
+        raise ConfigError(f"--sync-frames {frames}: at least 2")
+    probe = cfg.model_copy(update={"outputs": [], "cameras": [c.model_copy(update={"realtime": False})
+                                                               for c in cfg.cameras]})
+    log.info("--sync: finding the videos' time offsets from the first %d frame sets", frames)
+    run = run_replay(probe, fast=True, calibration=calibration, max_frames=frames, components=components)
+    tracks = tracks_from_results(run.results, names)
+    cams = run.calibration or calibration
+    lent = {c.name: float(c.time_offset_ms) for c in cfg.cameras}
+    found, applied = {}, dict(lent)
+    for n in names:
+        if n == ref:
+            continue
+        if n not in cams or ref not in cams:
+            raise ConfigError(f"--sync: camera {n if n not in cams else ref!r} is not in the calibration "
+                              f"(it has {sorted(cams)})")
+        if ref not in tracks or n not in tracks:
+            from mocapd.calibration.sync import SyncResult
+
+            found[n] = SyncResult(float("nan"), float("nan"), 0, float("inf"), float("nan"))
+            continue
+        r = estimate_offset(cams[ref], tracks[ref], cams[n], tracks[n])
+        found[n] = r
+        if r.reliable:
+            applied[n] = round(lent[n] + r.offset_ms, 1)
+        else:
+            log.warning("--sync: no time offset for %s (the person hardly moved in the first %d frame sets, or the "
+                        "views share too few keypoints): it keeps %+.1f ms", n, frames, lent[n])
+    cameras = [c.model_copy(update={"time_offset_ms": applied[c.name]}) for c in cfg.cameras]
+    return cfg.model_copy(update={"cameras": cameras}), SyncPass(ref, found, lent, applied, run.frames)
+
+
 def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
     n = run.frames
     ex = run.extra
@@ -565,6 +675,9 @@ def main(args) -> int:
 
     # SIGTERM (timeout, a job runner) as Ctrl-C: stop, write what was processed (it killed
     # the replay outright: no POSES.npz, the recording cut off); a second Ctrl-C exits at once
+    synced = None
+    if args.sync:
+        cfg, synced = sync_pass(cfg, calib, frames=args.sync_frames, ref=args.sync_ref)
     with _Stop("writing what was processed", log) as st, serve_for_cli(cfg.preview, enabled=args.preview) as preview:
         run = run_replay(cfg, fast=not args.realtime, calibration=calib, out_recording=args.out_recording,
                          max_frames=args.max_frames, preview=preview, stop=st.event)
@@ -575,6 +688,6 @@ def main(args) -> int:
         log.info("%s: gender \"neutral\": the body model %s does not say its gender (no gender key, not an "
                  "official SMPL file name)", args.out_poses, cfg.fitting.body)
     save_npz_deterministic(args.out_poses, results_to_arrays(run.results, run.cameras, gender=gender))
-    print(format_table(summary_rows(run)))
+    print(format_table(summary_rows(run) + (synced.rows() if synced else [])))
     print(f"poses: {args.out_poses}" + (f"\nrecording: {run.recording}" if run.recording else ""))
     return 0

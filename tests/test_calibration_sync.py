@@ -212,6 +212,128 @@ def test_calibrate_sync_reads_a_recordings_keypoints_and_calibration(tmp_path, c
     assert "name = 'b'\ntime_offset_ms = 60." in out and "name = 'c'" not in out
 
 
+# ------------------------------------------------------------------ replay --sync
+class _SeenDetector:
+    """A detector that sees what a camera of ``rig`` filmed: the moving body at the moment its
+    frame shows (the frame's index in its file, written as its grey level, at ``FPS``, plus
+    the moment that camera's recording started: ``started_s``), projected by that camera."""
+
+    def __init__(self, rig: dict, started_s: dict, still: bool = False):
+        self.rig, self.started_s, self.still = rig, started_s, still
+
+    def __call__(self, cfg=None, with_mask=False):
+        return self
+
+    def process(self, frame):
+        from mocapd.fitting.types import Keypoints2p5D
+
+        index = int(round(float(frame.image_bgr.mean())))
+        moment = index / FPS + self.started_s[frame.camera]
+        X = _body(np.array([moment]), self.still)[0]
+        uv = self.rig[frame.camera].project(X)
+        return Keypoints2p5D(frame.camera, frame.timestamp_ns, uv, np.zeros(26), np.full(26, 0.9), seq=frame.seq)
+
+    def reset(self):
+        pass
+
+
+def _grey_videos(tmp_path, names, n=200):
+    """Videos whose frame i is grey level i (the detector reads the index back)."""
+    import cv2
+
+    out = []
+    for name in names:
+        p = tmp_path / f"{name}.avi"
+        w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), FPS, (64, 48))
+        for i in range(n):
+            w.write(np.full((48, 64, 3), i, np.uint8))
+        w.release()
+        out.append(p)
+    return out
+
+
+def _sync_setup(tmp_path, started_s, lent=None, still=False):
+    from daemon_fakes import FakeRig, FakeSink, make_components
+
+    from mocapd.daemon.config import validate_dict
+    from mocapd.daemon.replay import replay_config
+    from mocapd.drivers.cameras import open_camera
+
+    a, b = _rig((64, 48))  # (the videos' frame size)
+    rig = {"a": a, "b": b}
+    base = validate_dict({"cameras": [{"name": n, "kind": "fake", "time_offset_ms": v}
+                                      for n, v in (lent or {}).items()],
+                          "metrics": {"enabled": False}, "preview": {"enabled": False}}, "<t>")
+    tmp_path.mkdir(exist_ok=True)
+    cfg = replay_config(_grey_videos(tmp_path, ["a", "b"]), base, outputs=False)
+    comp = make_components(FakeRig(), [FakeSink(queue_len=400)])
+    comp.open_camera = open_camera
+    comp.make_detector = _SeenDetector(rig, started_s, still)
+    calib = rig
+    return cfg, comp, calib
+
+
+def test_replay_sync_finds_a_videos_offset_and_the_replay_then_uses_it(tmp_path):
+    """Camera b's recording started 50 ms after a's: its frame i shows the moment a's frame
+    i + 3 shows. The --sync pass finds +50 ms (what to add to b's frame times) through the
+    pipeline's own detections; the config it returns carries it, and a second pass over that
+    config finds the views at one instant (~0 more), with the offset kept."""
+    from mocapd.daemon.replay import sync_pass
+
+    cfg, comp, calib = _sync_setup(tmp_path, {"a": 0.0, "b": 0.050})
+    synced, found = sync_pass(cfg, calib, frames=150, components=comp)
+    r = found.results["b"]
+    assert found.ref == "a" and r.reliable and abs(r.offset_ms - 50.0) < 2.0, r
+    assert found.frames == 150
+    assert [c.time_offset_ms for c in synced.cameras] == [0.0, found.applied["b"]] and found.applied["b"] == round(
+        r.offset_ms, 1)
+    again, second = sync_pass(synced, calib, frames=150, components=comp)
+    assert abs(second.results["b"].offset_ms) < 2.0 and second.lent["b"] == found.applied["b"]
+    assert abs(again.cameras[1].time_offset_ms - 50.0) < 2.0
+    rows = dict(found.rows())
+    assert rows["b time offset"].startswith(f"{found.applied['b']:+.1f} ms against a (found from the person")
+
+
+def test_replay_sync_adds_to_the_offset_the_config_lends_and_keeps_it_when_nothing_moves(tmp_path):
+    """The pass runs on the timeline the config's offsets make: b lent +20 ms is found +30 ms
+    more, and applied at +50. A person standing still determines no offset: the lent one is
+    kept and the summary row says so."""
+    from mocapd.daemon.replay import sync_pass
+
+    cfg, comp, calib = _sync_setup(tmp_path, {"a": 0.0, "b": 0.050}, lent={"b": 20.0})
+    synced, found = sync_pass(cfg, calib, frames=150, components=comp)
+    assert abs(found.results["b"].offset_ms - 30.0) < 2.0 and abs(synced.cameras[1].time_offset_ms - 50.0) < 2.0
+    cfg, comp, calib = _sync_setup(tmp_path / "still", {"a": 0.0, "b": 0.050}, lent={"b": 20.0}, still=True)
+    synced, found = sync_pass(cfg, calib, frames=150, components=comp)
+    assert not found.results["b"].reliable and synced.cameras[1].time_offset_ms == 20.0
+    assert "not determined" in dict(found.rows())["b time offset"]
+
+
+def test_replay_sync_refuses_what_it_cannot_synchronise(tmp_path):
+    from mocapd.daemon.errors import ConfigError
+    from mocapd.daemon.replay import replay_config, sync_pass
+
+    cfg, comp, calib = _sync_setup(tmp_path, {"a": 0.0, "b": 0.0})
+    with pytest.raises(ConfigError, match="--sync: a calibration is needed"):
+        sync_pass(cfg, None, components=comp)
+    with pytest.raises(ConfigError, match="--sync-ref 'c': not one of the inputs"):
+        sync_pass(cfg, calib, ref="c", components=comp)
+    with pytest.raises(ConfigError, match="--sync-frames 1"):
+        sync_pass(cfg, calib, frames=1, components=comp)
+    one = replay_config([tmp_path / "a.avi"], outputs=False)
+    with pytest.raises(ConfigError, match="--sync: two videos or more"):
+        sync_pass(one, calib, components=comp)
+    with pytest.raises(ConfigError, match="not in the calibration"):
+        sync_pass(cfg, {"a": calib["a"]}, components=comp)
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder
+
+    with McapRecorder(tmp_path / "r.mcap") as rec:
+        rec.write_frame(Frame("a", np.zeros((8, 8, 3), np.uint8), 10**9, seq=0))
+        rec.write_frame(Frame("b", np.zeros((8, 8, 3), np.uint8), 10**9, seq=0))
+    with pytest.raises(ConfigError, match="--sync: for video inputs"):
+        sync_pass(replay_config([tmp_path / "r.mcap"], outputs=False), calib, components=comp)
+
 
 def _exchanged(uv: np.ndarray, frames: slice) -> np.ndarray:
     """uv with the legs and arms of ``frames`` labelled the other way round (a detector's swap)."""
