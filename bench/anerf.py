@@ -174,7 +174,9 @@ def _demo(views: list[str], folder: Path, frames: int) -> Path:
     rec = folder / "demo.mcap"
     if not rec.exists():
         subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "demo", "--views", ",".join(views), "--out",
-                        str(folder), "--no-preview", "--no-video", "--max-frames", str(frames)], check=True)
+                        str(folder), "--no-preview", "--no-video", "--max-frames", str(frames)]
+                       # (the views as they come, as the README's A-NeRF numbers were measured)
+                       + (["--no-sync"] if len(views) > 1 else []), check=True)
     return rec
 
 
@@ -195,7 +197,8 @@ class HeldOutView:
     """2D keypoints of the held-out view and its camera (adapted to its frames as the
     realtime path adapts it); scores poses by reprojection."""
 
-    def __init__(self, recording: Path, name: str = HELD_OUT, conf: float = 0.5, tol_ms: float = 5.0):
+    def __init__(self, recording: Path, name: str = HELD_OUT, conf: float = 0.5, tol_ms: float = 5.0,
+                 offset_ms: float = 0.0):
         from mocapd.drivers.recording import read_recording
 
         rec = read_recording(recording)
@@ -204,7 +207,10 @@ class HeldOutView:
         if frames and frames[0].size_wh != cam.size_wh:
             cam = cam.for_image_size(frames[0].size_wh)
         self.cam, self.name, self.conf, self.tol_ns = cam, name, conf, tol_ms * 1e6
-        self.kps = {k.timestamp_ns: k for k in rec.keypoints.get(name, [])}
+        # offset_ms: the view's time offset against the poses' timeline (calibrate sync's sign:
+        # added to its frame times)
+        shift = int(round(offset_ms * 1e6))
+        self.kps = {k.timestamp_ns + shift: k for k in rec.keypoints.get(name, [])}
         self.ts = np.array(sorted(self.kps), np.int64)
         if not self.ts.size:
             raise RuntimeError(f"{recording}: no 2D keypoints of {name}")
@@ -214,14 +220,35 @@ class HeldOutView:
         confidence > conf (NaN elsewhere and in frames with no keypoints within tol)."""
         out = np.full((len(timestamps_ns), 26), np.nan)
         for f, t in enumerate(timestamps_ns):
-            i = int(np.argmin(np.abs(self.ts - int(t))))
-            if abs(int(self.ts[i]) - int(t)) > self.tol_ns:
+            seen = self.at(int(t))
+            if seen is None:
                 continue
-            kp = self.kps[int(self.ts[i])]
+            uv, ok = seen
             X = body.keypoints(np.asarray(pose_aa[f]).reshape(72), betas[f], np.asarray(trans[f])[None], scale[f])[0]
-            ok = kp.conf > self.conf
-            out[f, ok] = np.linalg.norm(self.cam.project(X)[ok] - kp.uv_px[ok], axis=-1)
+            out[f, ok] = np.linalg.norm(self.cam.project(X)[ok] - uv[ok], axis=-1)
         return out
+
+    def at(self, t: int):
+        """(uv (26, 2), ok (26,)) the held-out view's keypoints at time ``t``: its frame there
+        (within 1 us), else interpolated between the two frames around ``t`` (at most two frame
+        periods apart; a pose set's time need not be one of this camera's frame times when the
+        views were shifted by time offsets), else its nearest frame within ``tol_ms``; None."""
+        i = int(np.searchsorted(self.ts, t))
+        if i < self.ts.size and abs(int(self.ts[i]) - t) <= 1000:
+            kp = self.kps[int(self.ts[i])]
+            return kp.uv_px, kp.conf > self.conf
+        if 0 < i < self.ts.size:
+            a, b = int(self.ts[i - 1]), int(self.ts[i])
+            period = float(np.median(np.diff(self.ts))) if self.ts.size > 1 else 0.0
+            if b - a <= 2 * period:
+                ka, kb = self.kps[a], self.kps[b]
+                w = (t - a) / (b - a)
+                return (1 - w) * ka.uv_px + w * kb.uv_px, (ka.conf > self.conf) & (kb.conf > self.conf)
+        j = int(np.argmin(np.abs(self.ts - t)))
+        if abs(int(self.ts[j]) - t) > self.tol_ns:
+            return None
+        kp = self.kps[int(self.ts[j])]
+        return kp.uv_px, kp.conf > self.conf
 
 
 def _stats(e: np.ndarray) -> dict:

@@ -48,7 +48,7 @@ def detections(out: Path, frames: int):
     rec_path = out / "demo.mcap"
     if not rec_path.exists():
         subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "demo", "--multiview", "--out", str(out),
-                        "--no-preview", "--no-video", "--max-frames", str(frames)], check=True,
+                        "--no-preview", "--no-video", "--no-sync", "--max-frames", str(frames)], check=True,
                        capture_output=True)  # fmt: skip
     rec = read_recording(rec_path, images=False)  # (each camera's frame size from its first image alone)
     sizes = first_frame_sizes(rec_path, sorted(rec.keypoints))

@@ -28,13 +28,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from anerf import DEMO_VIEWS, HeldOutView, _stats  # noqa: E402
 
 
-def run_subset(views: list[str], folder: Path, frames: int) -> tuple[Path, str]:
+def run_subset(views: list[str], folder: Path, frames: int, sync: bool = False) -> tuple[Path, str]:
     """(the folder of ``mocapd demo --views VIEWS``: poses.npz, demo.mcap; its "swaps undone"
     summary row), cached."""
     poses, log = folder / "poses.npz", folder / "summary.txt"
     if not (poses.exists() and log.exists() and (folder / "demo.mcap").exists()):
         r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "demo", "--views", ",".join(views), "--out",
-                            str(folder), "--no-preview", "--no-video", "--max-frames", str(frames)],
+                            str(folder), "--no-preview", "--no-video", "--max-frames", str(frames)]
+                           + (["--sync" if sync else "--no-sync"] if len(views) > 1 else []),
                            check=True, capture_output=True, text=True)  # fmt: skip
         log.write_text(r.stdout)
     m = re.search(r"^\s*swaps undone\s+(.*)$", log.read_text(), re.M)
@@ -55,6 +56,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sets", nargs="*", help="camera subsets, each comma-separated (default: every pair and triple)")
     ap.add_argument("--frames", type=int, default=100, help="frame sets per run (the demo has 100)")
     ap.add_argument("--out", type=Path, default=Path("out/bench_views"))
+    ap.add_argument("--sync", action="store_true",
+                    help="also with the views' time offsets found from the person (mocapd demo --sync)")
     args = ap.parse_args(argv)
     from mocapd.fitting import load_body_model
 
@@ -67,16 +70,29 @@ def main(argv=None) -> int:
     held = {}
     print(f"Pose2Sim demo, {args.frames} frames, every frame; held-out views scored on their own 2D keypoints "
           f"(conf > 0.5), px\n")  # fmt: skip
-    print(f"| {'views':<19} | {'held out':<8} | {'mean':>6} | {'median':>6} | {'n':>5} | swaps undone")
-    print(f"|{'-' * 21}|{'-' * 10}|{'-' * 8}|{'-' * 8}|{'-' * 7}|{'-' * 14}")
+    off = {}
+    if args.sync:  # every view's offset against cam01, from the four views (mocapd demo --sync's rows)
+        folder, _ = run_subset(list(DEMO_VIEWS), args.out / "all_sync", args.frames, sync=True)
+        text = (folder / "summary.txt").read_text()
+        off = {v: 0.0 if v == DEMO_VIEWS[0] else float(re.search(rf"^\s*{v} time offset\s+([-+][0-9.]+) ms",
+                                                                  text, re.M).group(1)) for v in DEMO_VIEWS}
+        print("views' time offsets against cam01 (4 views): " + ", ".join(f"{v} {o:+.1f} ms" for v, o in off.items()))
+        print("(with them, a held-out view is scored at the poses' instant: its keypoints shifted by its offset "
+              "against the subset's first view, between its frames)\n")
+    print(f"| {'views':<23} | {'held out':<8} | {'mean':>6} | {'median':>6} | {'n':>5} | swaps undone")
+    print(f"|{'-' * 25}|{'-' * 10}|{'-' * 8}|{'-' * 8}|{'-' * 7}|{'-' * 14}")
     for s in sets:
-        folder, swaps = run_subset(s, args.out / "_".join(s), args.frames)
-        for v in (v for v in DEMO_VIEWS if v not in s):
-            if v not in held:
-                held[v] = HeldOutView(run_subset([v], args.out / f"alone_{v}", args.frames)[0] / "demo.mcap", v)
-            r = score(body, folder / "poses.npz", held[v])
-            print(f"| {'+'.join(s):<19} | {v:<8} | {r['mean']:6.1f} | {r['median']:6.1f} | {r['n']:5d} | {swaps}")
-            swaps = ""
+        for sync in (False, True) if args.sync else (False,):
+            folder, swaps = run_subset(s, args.out / ("_".join(s) + ("_sync" if sync else "")), args.frames, sync)
+            label = "+".join(s) + (" sync" if sync else "")
+            for v in (v for v in DEMO_VIEWS if v not in s):
+                key = (v, off.get(v, 0.0) - off.get(s[0], 0.0))
+                if key not in held:
+                    rec = run_subset([v], args.out / f"alone_{v}", args.frames)[0] / "demo.mcap"
+                    held[key] = HeldOutView(rec, v, offset_ms=key[1])
+                r = score(body, folder / "poses.npz", held[key])
+                print(f"| {label:<23} | {v:<8} | {r['mean']:6.1f} | {r['median']:6.1f} | {r['n']:5d} | {swaps}")
+                swaps = ""
     return 0
 
 
