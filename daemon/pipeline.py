@@ -1499,6 +1499,38 @@ class Pipeline:
             self._person_request = (rid, action)
             return {"id": rid, "action": action}
 
+    def carry_person_over(self, prev: Pipeline) -> None:
+        """Go on with the operator's person requests where ``prev`` (the pipeline a reload
+        replaces, stopped) left them: a request it had not taken, or had taken and not yet
+        decided, waits here for this pipeline's next set, under its id, so that ``mocapd
+        person`` gets its outcome (before, it waited in vain and blamed the sets); the request
+        count, the switches, the sets checked and the last outcome go on too. This pipeline
+        starts afresh (whom it follows is chosen again), so a ``next`` carried over is decided
+        against whoever it follows then. A reloaded config without a person check answers the
+        request at once (``nobody``, naming why). Call it before this pipeline starts."""
+        with prev._person_lock:
+            req, prev._person_request = prev._person_request, None
+            ids = prev._person_ids
+        if req is None:
+            live = prev._person_switch or prev._person_reacquire
+            if live is not None:
+                req = (live["id"], "next" if live is prev._person_switch else "reacquire")
+        self._person_switches, self._person_sets = prev._person_switches, prev._person_sets
+        self._person_last = dict(prev._person_last) if prev._person_last is not None else None
+        with self._person_lock:
+            self._person_ids = ids
+        if req is None:
+            return
+        why = self.person_check_off()
+        if why is not None:
+            self._person_outcome(req[0], req[1], "nobody", f"the config was reloaded before it was decided, and "
+                                 f"now {why}", level=logging.WARNING)
+            return
+        log.info("person %s (request %d): carried over the reload, taken at the next set", req[1], req[0])
+        with self._person_lock:
+            if self._person_request is None:
+                self._person_request = req
+
     def _person_take(self, target, ts: int) -> bool:
         """Take the operator's request waiting for this set (the coordinator, in
         :meth:`_check_person`). ``"next"``: from this set on, for up to ``PERSON_SWITCH_S`` of

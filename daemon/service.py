@@ -385,6 +385,7 @@ class Service:
             p = Pipeline(cfg, self._components_for_build())
             if self.pipeline is not None:  # a reload: counters go on from the replaced pipeline's
                 p.metrics.carry_over(self.pipeline.metrics)
+                p.carry_person_over(self.pipeline)  # (and the operator's person requests)
             if self.preview is not None:
                 self.preview.watch(p)
             p.start()

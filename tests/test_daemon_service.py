@@ -410,10 +410,13 @@ def test_counters_and_histograms_keep_counting_across_a_reload(tmp_path):
             assert svc.started.wait(5)
             assert wait_until(lambda: svc.pipeline.published > 30, 5)
             first = svc.pipeline
+            # (the person requests' bookkeeping goes on too: Pipeline.carry_person_over)
+            first._person_last = {"id": 99, "action": "next", "result": "kept", "message": "m", "followed": None}
             out["before"] = scrape(svc.metrics_server.url)
             kill(signal.SIGHUP)
             assert wait_until(lambda: svc.reloads == 1 and svc.pipeline is not first, 5)
             out["old_published"] = first.published
+            out["person_last"] = svc.pipeline.stats()["person"]["last"]
             assert wait_until(lambda: svc.pipeline.published > 5, 5)
             out["new_published_min"] = svc.pipeline.published
             out["after"] = scrape(svc.metrics_server.url)
@@ -422,6 +425,7 @@ def test_counters_and_histograms_keep_counting_across_a_reload(tmp_path):
 
     _run_with(svc, script, join_s=10.0)
     b, a = out["before"], out["after"]
+    assert out["person_last"]["id"] == 99
     pub_b, pub_a = one(b, "mocapd_poses_published_total"), one(a, "mocapd_poses_published_total")
     assert pub_a >= out["old_published"] + out["new_published_min"] > pub_b
     for name, labels in (("mocapd_e2e_latency_seconds_count", {}),

@@ -467,3 +467,67 @@ def test_a_looped_file_starting_again_restarts_the_tracking_once_and_the_person_
     assert pipe._person_epoch == 1
     pipe._note_loop(views(4, [2, 2, 2, 2]))
     assert pipe._person_epoch == 2 and pipe.stats()["loop_restarts"] == 2
+
+
+# ------------------------------------------------------------------ over a reload
+def _pipeline(world: World, n_frames: int, n_cams: int = 4) -> Pipeline:
+    frig = FakeRig(fps=50, n_frames=n_frames, file_time=True, size_fn=lambda cam, seq: SIZE)
+    comp = make_components(frig, [FakeSink(queue_len=1000)], FakeFitter(), world.cams)
+    comp.make_detector, comp.triangulate, comp.association = world.make_detector, triangulate, association
+    return Pipeline(config(n_cams, calibrated=n_cams > 1), comp, lossless=True)
+
+
+def _play(pipe: Pipeline) -> dict:
+    pipe.start()
+    try:
+        assert pipe.wait_done(30)
+    finally:
+        pipe.stop(2)
+    return pipe.stats()["person"]
+
+
+def test_a_request_not_yet_taken_is_taken_by_the_pipeline_a_reload_starts():
+    """A reload replaces the pipeline between a request and the set that would take it: the
+    new pipeline takes it under its id (``mocapd person`` waits for that id), and the request
+    count, switches, sets checked and last outcome go on from the old one."""
+    world = World([A, B], {"cam0": 1, "cam1": 1, "cam2": 0, "cam3": 0})
+    old = world.pipe = _pipeline(world, 10)
+    st = _play(old)
+    assert st["sets_checked"] == 10 and st["requests"] == 0
+    rid = old.request_person("reacquire")["id"]  # (after its last set: nothing takes it there)
+    new = _pipeline(world, 10)
+    new.carry_person_over(old)
+    assert new.stats()["person"]["pending"] == "reacquire" and old.stats()["person"]["pending"] is None
+    world.pipe = new
+    p = _play(new)
+    assert p["last"]["id"] == rid and p["last"]["result"] == "reacquired", p["last"]
+    assert p["requests"] == 1 and p["pending"] is None and p["sets_checked"] == 20
+
+
+def test_a_next_in_progress_at_a_reload_is_decided_by_the_new_pipeline():
+    """Taken but not decided (PERSON_SWITCH_S not over: nobody else in view): the new pipeline
+    decides it, under its id."""
+    world = World([A], dict.fromkeys(NAMES, 0), {7: "next"})
+    old = world.pipe = _pipeline(world, 10)
+    st = _play(old)
+    assert st["pending"] == "next" and st["last"] is None
+    rid = world.replies[7]["id"]
+    world.requests = {}
+    new = _pipeline(world, 200)  # (4 s of sets: past PERSON_SWITCH_S)
+    new.carry_person_over(old)
+    world.pipe = new
+    p = _play(new)
+    assert p["last"]["id"] == rid and p["last"]["action"] == "next" and p["last"]["result"] in ("kept", "nobody")
+    assert p["pending"] is None and p["requests"] == 1
+
+
+def test_a_reload_to_a_config_without_a_person_check_answers_the_request_naming_why():
+    world = World([A], dict.fromkeys(NAMES, 0))
+    old = world.pipe = _pipeline(world, 3)
+    _play(old)
+    rid = old.request_person("next")["id"]
+    one = _pipeline(world, 3, n_cams=1)
+    one.carry_person_over(old)
+    last = one.stats()["person"]["last"]
+    assert last["id"] == rid and last["result"] == "nobody"
+    assert "reloaded before it was decided" in last["message"] and "calibrated rig" in last["message"]
