@@ -147,6 +147,26 @@ def test_packets_split_from_a_noisy_stream_and_bad_crc_is_skipped():
     assert dynamixel.describe_hardware_error(0b100100) == "overheating, overload"
 
 
+def test_a_stream_cut_anywhere_gives_the_same_packets_once_the_rest_comes():
+    """A serial read ends wherever the UART's buffer did: cut at every byte (inside the header
+    too, and inside a stuffed FF FF FD FD of the params), the bytes kept for later plus the
+    next read give every packet exactly once."""
+    a = dynamixel.status(1, 0, b"\xff\xff\xfd\x07")  # (stuffed: FF FF FD FD 07)
+    b = dynamixel.status(2, 0x80, b"\x04")
+    assert b"\xff\xff\xfd\xfd" in a
+    stream = b"\x00" + a + b"\xff\xff" + b
+    want = [(1, dynamixel.STATUS, b"\x00\xff\xff\xfd\x07"), (2, dynamixel.STATUS, b"\x80\x04")]
+    for cut in range(len(stream) + 1):
+        first, rest = dynamixel.split_packets(stream[:cut])
+        second, left = dynamixel.split_packets(rest + stream[cut:])
+        assert first + second == want and left == b"", cut
+    got, buf = [], b""  # and one byte per read
+    for byte in stream:
+        pkts, buf = dynamixel.split_packets(buf + bytes([byte]))
+        got += pkts
+    assert got == want
+
+
 def test_healthy_servos_are_read_and_commanded(bus):
     s = sink_on(bus, status_timeout_ms=200.0)
     try:
