@@ -175,6 +175,8 @@ COUNTERS: dict[str, tuple[str, list[str]]] = {
                             "than the rig's (several people in view)", ["camera"]),
     "mocapd_views_aligned": ("frame sets a camera's view was interpolated to the set's time in (its frame came "
                              "later than the set's earliest: cameras without hardware sync)", ["camera"]),
+    "mocapd_one_view_sets": ("frame sets whose only calibrated view of the person was placed on its rays at the "
+                             "last triangulated set's depth (a slower camera's set, the others occluded)", ["camera"]),
 }
 
 
@@ -198,6 +200,8 @@ def counter_values(s: dict) -> dict[str, dict[tuple, float]]:
         out["mocapd_other_person"][(cam,)] = v
     for cam, v in s.get("aligned", {}).items():
         out["mocapd_views_aligned"][(cam,)] = v
+    for cam, v in s.get("one_view", {}).items():
+        out["mocapd_one_view_sets"][(cam,)] = v
     return out
 
 
@@ -359,6 +363,9 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     aligned = {lb["camera"]: v for lb, v in m.get("mocapd_views_aligned_total", []) if v}
     if aligned:
         lines.append("views aligned to their set's time: " + ", ".join(f"{c} {int(v)}" for c, v in sorted(aligned.items())))
+    alone = {lb["camera"]: v for lb, v in m.get("mocapd_one_view_sets_total", []) if v}
+    if alone:
+        lines.append("one view on its rays (sets): " + ", ".join(f"{c} {int(v)}" for c, v in sorted(alone.items())))
     sinks: dict[str, dict[str, float]] = collections.defaultdict(dict)
     for lb, v in m.get("mocapd_sink_stat", []):
         sinks[lb["sink"]][lb["stat"]] = v

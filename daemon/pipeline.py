@@ -93,6 +93,12 @@ SWAP_GROUP_NAMES = LR_GROUP_NAMES
 SWAP_GROUPS = LR_GROUPS
 # the previous frame set's fused keypoints help decide a swap when they are this recent
 SWAP_PRIOR_MAX_NS = 100_000_000
+# a set with one calibrated view of the person (a slower camera's set, the others occluded)
+# places each keypoint on its ray at the last triangulated set's depth while that set is this
+# recent; later it is lifted (on the Pose2Sim demo at 60 fps, against the other views'
+# triangulation: 29 mm mean a frame after, 48 mm four frames after; lifted 122 mm; linear,
+# the two meet at ~20 frames: calibration.triangulate.on_rays)
+SINGLE_VIEW_MAX_NS = 250_000_000
 # with two views and no prior the body's handedness names the wrong view (correct_swaps' anatomy)
 SWAP_ANATOMY = {"nose": HALPE_INDEX["nose"], **{
     key: (HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for key, n in (
@@ -114,6 +120,9 @@ class Components:
     make_recorder: Callable[..., Any] | None = None  # (path, RecordingConfig) -> McapRecorder
     load_calibration: Callable[..., dict] | None = None  # (path) -> {name: CameraModel}
     correct_swaps: Callable[..., tuple] | None = None  # (cams, uv, conf, groups, prior=) -> (uv, conf, swapped (C, G))
+    # a set's only calibrated view placed by the last triangulated set (calibration.triangulate.one_view):
+    # (cam, uv (N,2), conf (N,), prior (N,3), groups) -> (xyz, conf3, uv, conf, swapped (G,)); None: lifted
+    one_view: Callable[..., tuple] | None = None
     # several people in view: mocapd.calibration.association (choose_views, aim_point,
     # body_from_points, body_points, person_size_px, region_in_view) or a stand-in; None: no check
     association: Any = None
@@ -150,6 +159,7 @@ def default_components() -> Components:
     recorder = imp("mocapd.drivers.recording", "McapRecorder", "recording")
     load_calib = imp("mocapd.calibration.formats", "load_calibration", "calibration files")
     swaps = imp("mocapd.calibration.triangulate", "correct_swaps", "left/right swap correction")
+    one_view = imp("mocapd.calibration.triangulate", "one_view", "one calibrated view on its rays")
     anatomy = imp("mocapd.calibration.triangulate", "Anatomy", "left/right swap correction")
     if isinstance(anatomy, type):  # (not the stand-in of a missing module)
         swaps = functools.partial(swaps, anatomy=anatomy(**SWAP_ANATOMY))
@@ -178,6 +188,7 @@ def default_components() -> Components:
         make_recorder=recorder,
         load_calibration=load_calib,
         correct_swaps=swaps,
+        one_view=one_view,
         association=association,
     )
 
@@ -863,6 +874,8 @@ class Pipeline:
 
             self._aligner = ViewAligner(min_conf=cfg.fitting.min_conf)
         self._aligned: dict[str, int] = {}
+        # sets whose only calibrated view was placed on its rays by the last triangulated set (_one_view)
+        self._one_view_sets: dict[str, int] = {}
         # several people in view (_check_person): the person the rig follows, (t_ns, centre (3,),
         # (26, 3) body for the views' regions), and per camera the sets it followed someone else
         self._rig_person: tuple[int, np.ndarray, np.ndarray] | None = None
@@ -1708,6 +1721,8 @@ class Pipeline:
                                          {k: present[k].frame for k in calibrated})
                 if kp3d is not None and _n_good(kp3d.conf, thr) < min_kp:
                     kp3d = None
+            elif self.multiview and len(calibrated) == 1:
+                kp3d = self._one_view(calibrated[0], good[calibrated[0]], calib, ts, seq)
             if kp3d is None and good:
                 kp3d = self._lift_best(good, present, calib, ts, seq)
         except Exception as e:
@@ -1789,6 +1804,28 @@ class Pipeline:
         used = np.asarray(used, dtype=bool) if used is not None else np.ones(conf.shape, bool)
         return Keypoints3D(timestamp_ns=ts, xyz_m=xyz, conf=c3, frame="world", cameras=tuple(names),
                            uv_px=uv, uv_conf=np.where(used, conf, 0.0), seq=seq)
+
+    def _one_view(self, name: str, kp: Keypoints2p5D, calib: dict, ts: int, seq: int) -> Keypoints3D | None:
+        """The set's only calibrated view of the person, while the last triangulated set is
+        recent (``SINGLE_VIEW_MAX_NS``): its swaps against that set undone, each keypoint on
+        its ray at the point nearest where that set had it (``Components.one_view``). Lifting
+        the one view instead put the body ~12 cm off every other set of a rig whose other
+        cameras run at half the rate, and shook the published pose at that rate. None: no
+        such set, or too few keypoints placed (then it is lifted)."""
+        prior = self._swap_prior
+        if self.comp.one_view is None or prior is None or not 0 < ts - prior[0] <= SINGLE_VIEW_MAX_NS:
+            return None
+        xyz, c3, uv, conf, swapped = self.comp.one_view(calib[name], kp.uv_px, kp.conf, prior[1], SWAP_GROUPS)
+        c3 = np.asarray(c3, dtype=np.float64)
+        if _n_good(c3, self.cfg.fitting.min_conf) < self.cfg.filter.min_tracked_keypoints:
+            return None
+        for g in np.flatnonzero(swapped):
+            key = f"{name}:{SWAP_GROUP_NAMES[g]}"
+            self._swaps[key] = self._swaps.get(key, 0) + 1
+        self._one_view_sets[name] = self._one_view_sets.get(name, 0) + 1
+        return Keypoints3D(timestamp_ns=ts, xyz_m=np.asarray(xyz, dtype=np.float64), conf=c3, frame="world",
+                           cameras=(name,), uv_px=np.asarray(uv, np.float64)[None],
+                           uv_conf=np.where(c3 > 0, conf, 0.0)[None], seq=seq)
 
     def _gate_jumps(self, kp3d: Keypoints3D) -> Keypoints3D:
         """Hold out of this frame the 3D keypoints that jumped farther than a body part can
@@ -2121,6 +2158,8 @@ class Pipeline:
             # frame sets each camera followed another person than the rig's, left out of the fusion
             "other_person": dict(self._other_person),
             "aligned": dict(self._aligned),
+            # sets with one calibrated view, its keypoints on their rays at the last triangulated depth
+            "one_view": dict(self._one_view_sets),
             # several people in view: whom the rig follows, the operator's requests (request_person)
             "person": self._person_stats(),
             "loop_restarts": self.loop_restarts,  # looping file sources that started again (_note_loop)

@@ -614,6 +614,10 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
     if aligned:  # views whose frames came later than their set's (cameras without hardware sync)
         rows.append(("views aligned", ", ".join(f"{cam} {n} set(s)" for cam, n in aligned.items())
                      + " interpolated to the set's time"))
+    alone = {cam: n for cam, n in sorted(run.stats.get("one_view", {}).items()) if n}
+    if alone:  # sets with one calibrated view: on its rays at the last triangulated depth
+        rows.append(("one view on its rays", ", ".join(f"{cam} {n} set(s)" for cam, n in alone.items())
+                     + " placed at the last triangulated set's depth"))
     for name, st in run.stats.get("sinks", {}).items():
         keys = [k for k in ("sent", "submitted", "drops", "errors", "clients") if k in st]
         rows.append((f"sink {name}", ", ".join(f"{k} {st[k]}" for k in keys) or "-"))

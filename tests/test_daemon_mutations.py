@@ -326,6 +326,22 @@ def test_the_scrape_exports_the_sets_each_cameras_view_was_aligned_to_the_sets_t
     assert "aligned" not in table(PipelineMetrics(lambda: {"aligned": {"cam01": 0}}).registry)
 
 
+def test_the_scrape_exports_the_sets_whose_one_view_was_placed_on_its_rays():
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    m1 = PipelineMetrics(lambda: {"one_view": {"cam01": 7}})
+    m2 = PipelineMetrics(lambda: {"one_view": {"cam01": 3, "cam02": 0}})
+    m2.carry_over(m1)
+    s = _samples(m2.registry)
+    assert s[("mocapd_one_view_sets_total", (("camera", "cam01"),))] == 10
+    text = format_status(parse_exposition(generate_latest(m2.registry).decode()))
+    assert "one view on its rays (sets): cam01 10\n" in text + "\n"
+    assert "rays" not in format_status(parse_exposition(generate_latest(
+        PipelineMetrics(lambda: {"one_view": {"cam01": 0}}).registry).decode()))
+
+
 def test_the_scrape_exports_the_sets_each_camera_followed_another_person():
     """Several people in view: the sets each view was left out of for following someone else
     than the rig's person (``stats()["other_person"]``), per camera, carried over a reload, and
@@ -782,12 +798,14 @@ def test_the_replay_summary_names_the_swaps_undone_and_the_jumps_held_out():
         return dict(summary_rows(ReplayRun([_row(i + 1, 0) for i in range(3)], ["cam0", "cam1"], 3.0, stats, {})))
 
     got = rows({"swaps": {"cam1:legs": 21, "cam1:arms": 4, "cam0:face": 0}, "jumps": 7,
-                "other_person": {"cam1": 21, "cam0": 0}, "aligned": {"cam1": 40, "cam0": 0}})
+                "other_person": {"cam1": 21, "cam0": 0}, "aligned": {"cam1": 40, "cam0": 0},
+                "one_view": {"cam0": 9, "cam1": 0}})
     assert got["swaps undone"] == "cam1 arms 4, cam1 legs 21" and got["jumps held out"] == "7 keypoint(s)"
     assert got["other person"] == "cam1 21 set(s) left out (following someone else)"
     assert got["views aligned"] == "cam1 40 set(s) interpolated to the set's time"
+    assert got["one view on its rays"] == "cam0 9 set(s) placed at the last triangulated set's depth"
     quiet = rows({"swaps": {"cam0:face": 0}, "jumps": 0, "other_person": {"cam0": 0}, "aligned": {"cam0": 0}})
-    assert not {"swaps undone", "jumps held out", "other person", "views aligned"} & set(quiet)
+    assert not {"swaps undone", "jumps held out", "other person", "views aligned", "one view on its rays"} & set(quiet)
 
 
 def test_a_realtime_replay_below_0_9_of_the_recorded_speed_says_it_fell_behind():
