@@ -1809,7 +1809,7 @@ class Pipeline:
         """The set's only calibrated view of the person, while the last triangulated set is
         recent (``SINGLE_VIEW_MAX_NS``): its swaps against that set undone, each keypoint on
         its ray at the point nearest where that set had it (``Components.one_view``). Lifting
-        the one view instead put the body ~12 cm off every other set of a rig whose other
+        the one view instead put the body ~8 cm off every other set of a rig whose other
         cameras run at half the rate, and shook the published pose at that rate. None: no
         such set, or too few keypoints placed (then it is lifted)."""
         prior = self._swap_prior
