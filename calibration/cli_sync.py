@@ -66,7 +66,12 @@ def _tracks(inputs: list[str]):
 
 def main(args) -> int:
     from mocapd.calibration.formats import load_calibration
-    from mocapd.calibration.sync import MAX_AMBIGUITY_PERIODS, NEAR_BEST, estimate_offset
+    from mocapd.calibration.sync import (
+        MAX_AMBIGUITY_PERIODS,
+        NEAR_BEST,
+        estimate_offset,
+        pair_checks,
+    )
     from mocapd.daemon.errors import ConfigError
 
     tracks, sizes, calib = _tracks(args.inputs)
@@ -87,7 +92,7 @@ def main(args) -> int:
     print(f"offsets against {ref} (add to each camera's frame times: [[cameras]] time_offset_ms)")
     # (span: how far apart the offsets scoring within NEAR_BEST of the best lie; 0: sharper than a frame)
     print(f"  {'camera':<12} {'offset ms':>10} {'span ms':>8} {'residual px':>12} {'frames':>7}")
-    bad, lines = [], []
+    bad, lines, good = [], [], {}
     for n in names:
         if n == ref:
             continue
@@ -97,8 +102,19 @@ def main(args) -> int:
         print(f"  {n:<12} {r.offset_ms:>10.1f} {r.ambiguity_ms:>8.1f} {r.residual_px:>12.1f} {r.frames:>7d}{note}")
         if r.reliable:
             lines.append(f"# [[cameras]] name = {n!r}\ntime_offset_ms = {r.offset_ms:.1f}")
+            good[n] = r.offset_ms
         else:
             bad.append(n)
+    checks = pair_checks(cams, tracks, good, max_offset_s=args.max_offset_s, min_conf=args.min_conf)
+    if checks:
+        # the offsets are relative: a pair not through the reference must agree with them
+        print(f"\npairs timed directly, against their offsets through {ref} (ms)")
+        for c in checks:
+            print(f"  {c.a} -> {c.b}: {c.pair_ms:+.1f} (through {ref}: {c.through_ms:+.1f}, off by {c.off_ms:+.1f})")
+        worst = max(abs(c.off_ms) for c in checks)
+        period = float(np.median(np.diff(tracks[ref].t_ns))) / 1e6
+        print(f"  the pairs agree within {worst:.1f} ms ({worst / period:.1f} frames of {ref})"
+              + ("" if worst <= period else ": the offsets are good to about that, not to a millisecond"))
     if lines:
         print("\n" + "\n".join(lines))
     if bad:

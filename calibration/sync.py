@@ -191,3 +191,34 @@ def estimate_offset(ref: CameraModel, ref_track: Track, cam: CameraModel, track:
             res = float(c0 - (cm - cp) ** 2 / (8 * curv))
     near = grid[costs <= costs[i] * (1 + NEAR_BEST)]
     return SyncResult(off / 1e6, res, n, float(near.max() - near.min()) / 1e6, step / 1e6)
+
+
+class PairCheck(NamedTuple):
+    """Two cameras other than the reference timed against each other: ``pair_ms`` (what to add
+    to ``b``'s frame times to put them on ``a``'s clock, :func:`estimate_offset` of the pair)
+    against ``through_ms`` (what their offsets against the reference say: o_b - o_a)."""
+
+    a: str
+    b: str
+    pair_ms: float
+    through_ms: float
+
+    @property
+    def off_ms(self) -> float:
+        return self.pair_ms - self.through_ms
+
+
+def pair_checks(cams: dict, tracks: dict, offsets_ms: dict, **kw) -> list[PairCheck]:
+    """Each pair of the cameras in ``offsets_ms`` (their offsets against one reference, which
+    is not among them) timed directly, where that pair's own estimate is determined: offsets
+    that add up around every triangle agree within the detector's noise; on the Pose2Sim demo
+    they did not (cam02 -> cam03 -17.7 ms, -58.5 through cam01), a bias of the epipolar score
+    that no single pair shows. ``kw`` goes to :func:`estimate_offset`."""
+    names = list(offsets_ms)
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            r = estimate_offset(cams[a], tracks[a], cams[b], tracks[b], **kw)
+            if r.reliable:
+                out.append(PairCheck(a, b, r.offset_ms, offsets_ms[b] - offsets_ms[a]))
+    return out

@@ -501,6 +501,8 @@ class SyncPass:
     lent: dict
     applied: dict
     frames: int
+    checks: list = field(default_factory=list)  # calibration.sync.PairCheck of the other pairs
+    period_ms: float = 0.0  # the reference's frame period
 
     def rows(self) -> list[tuple[str, str]]:
         out = []
@@ -512,6 +514,12 @@ class SyncPass:
             else:
                 out.append((f"{n} time offset", f"not determined ({r.frames} frames; the person hardly moved or the "
                                                 f"views share too few keypoints): {self.applied[n]:+.1f} ms kept"))
+        if self.checks:  # the other pairs timed directly: how far the offsets can be trusted
+            worst = max(self.checks, key=lambda c: abs(c.off_ms))
+            frames = f" ({abs(worst.off_ms) / self.period_ms:.1f} frames)" if self.period_ms > 0 else ""
+            out.append(("time offsets, pairs", f"{len(self.checks)} pair(s) not through {self.ref} agree within "
+                                               f"{abs(worst.off_ms):.1f} ms{frames} ({worst.a} -> {worst.b} "
+                                               f"{worst.pair_ms:+.1f} ms, through {self.ref} {worst.through_ms:+.1f})"))
         return out
 
 
@@ -524,7 +532,7 @@ def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAME
     camera whose offset is not determined keeps its offset (the summary says so). Raises
     ConfigError when the inputs cannot be synchronised this way: not videos, one camera, no
     calibration, an unknown ``ref``."""
-    from mocapd.calibration.sync import estimate_offset
+    from mocapd.calibration.sync import estimate_offset, pair_checks
 
     names = [c.name for c in cfg.cameras]
     if any(c.kind != "video" for c in cfg.cameras):
@@ -565,8 +573,11 @@ def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAME
         else:
             log.warning("--sync: no time offset for %s (the person hardly moved in the first %d frame sets, or the "
                         "views share too few keypoints): it keeps %+.1f ms", n, frames, lent[n])
+    determined = {n: r.offset_ms for n, r in found.items() if r.reliable}
+    checks = pair_checks(cams, tracks, determined)
+    period = float(np.median(np.diff(tracks[ref].t_ns))) / 1e6 if ref in tracks else 0.0
     cameras = [c.model_copy(update={"time_offset_ms": applied[c.name]}) for c in cfg.cameras]
-    return cfg.model_copy(update={"cameras": cameras}), SyncPass(ref, found, lent, applied, run.frames)
+    return cfg.model_copy(update={"cameras": cameras}), SyncPass(ref, found, lent, applied, run.frames, checks, period)
 
 
 def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:

@@ -261,11 +261,13 @@ def _sync_setup(tmp_path, started_s, lent=None, still=False):
 
     a, b = _rig((64, 48))  # (the videos' frame size)
     rig = {"a": a, "b": b}
+    if "c" in started_s:
+        rig["c"] = CameraModel.from_fov("c", (64, 48), 60.0).look_at(np.array([-2.5, 1.5, 2.0]), np.array([0, 1.0, 0]))
     base = validate_dict({"cameras": [{"name": n, "kind": "fake", "time_offset_ms": v}
                                       for n, v in (lent or {}).items()],
                           "metrics": {"enabled": False}, "preview": {"enabled": False}}, "<t>")
     tmp_path.mkdir(exist_ok=True)
-    cfg = replay_config(_grey_videos(tmp_path, ["a", "b"]), base, outputs=False)
+    cfg = replay_config(_grey_videos(tmp_path, list(rig)), base, outputs=False)
     comp = make_components(FakeRig(), [FakeSink(queue_len=400)])
     comp.open_camera = open_camera
     comp.make_detector = _SeenDetector(rig, started_s, still)
@@ -292,6 +294,20 @@ def test_replay_sync_finds_a_videos_offset_and_the_replay_then_uses_it(tmp_path)
     assert abs(again.cameras[1].time_offset_ms - 50.0) < 2.0
     rows = dict(found.rows())
     assert rows["b time offset"].startswith(f"{found.applied['b']:+.1f} ms against a (found from the person")
+
+
+def test_replay_sync_says_how_well_the_other_pairs_agree_with_the_offsets(tmp_path):
+    """Three videos, b started 50 ms after a and c 30 ms before: b -> c timed directly is
+    what their offsets through a say, and the summary says within how much."""
+    from mocapd.daemon.replay import sync_pass
+
+    cfg, comp, calib = _sync_setup(tmp_path, {"a": 0.0, "b": 0.050, "c": -0.030})
+    synced, found = sync_pass(cfg, calib, frames=150, components=comp)
+    assert abs(found.applied["b"] - 50.0) < 2.0 and abs(found.applied["c"] + 30.0) < 2.0
+    (check,) = found.checks
+    assert (check.a, check.b) == ("b", "c") and abs(check.pair_ms + 80.0) < 2.0 and abs(check.off_ms) < 2.0
+    row = dict(found.rows())["time offsets, pairs"]
+    assert row.startswith("1 pair(s) not through a agree within ") and "frames) (b -> c -8" in row, row
 
 
 def test_replay_sync_adds_to_the_offset_the_config_lends_and_keeps_it_when_nothing_moves(tmp_path):
@@ -372,3 +388,42 @@ def test_an_offset_that_leaves_few_frames_in_common_is_not_scored():
     tb.uv_px[lag:] = _track(b, t[:12], t[:12] * 1e9, noise_px=0.0).uv_px
     r = estimate_offset(a, ta, b, tb, max_offset_s=2.0)
     assert r.reliable and abs(r.offset_ms - 20.0) < 3.0 and r.frames > 45, r
+
+
+def test_pairs_timed_directly_agree_with_offsets_that_add_up_and_name_one_that_does_not(tmp_path, capsys):
+    """Three cameras: b 40 ms late, c 25 ms early against a. Timed directly, b -> c is what
+    their offsets through a say (within 2 ms); an offset of b that is 30 ms wrong shows as
+    the pair being 30 ms off (the sign: the pair minus through the reference)."""
+    from mocapd.calibration.sync import pair_checks
+
+    a, b = _rig()
+    c = CameraModel.from_fov("c", (1280, 720), 60.0).look_at(np.array([-2.5, 1.5, 2.0]), np.array([0, 1.0, 0]))
+    t = np.arange(240) / FPS
+    tracks = {"a": _track(a, t, t * 1e9), "b": _track(b, t, t * 1e9 - 40e6, seed=1),
+              "c": _track(c, t, t * 1e9 + 25e6, seed=2)}
+    cams = {"a": a, "b": b, "c": c}
+    offs = {n: estimate_offset(a, tracks["a"], cams[n], tracks[n], max_offset_s=1.0).offset_ms for n in "bc"}
+    assert abs(offs["b"] - 40.0) < 2.0 and abs(offs["c"] + 25.0) < 2.0
+    (check,) = pair_checks(cams, tracks, offs, max_offset_s=1.0)
+    assert (check.a, check.b) == ("b", "c") and abs(check.pair_ms + 65.0) < 2.0 and abs(check.off_ms) < 2.0
+    (wrong,) = pair_checks(cams, tracks, {"b": offs["b"] + 30.0, "c": offs["c"]}, max_offset_s=1.0)
+    assert abs(wrong.off_ms - 30.0) < 2.0
+    # `mocapd calibrate sync` says so after the offsets
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.cli import main as cli
+
+    save_calibration(cams, tmp_path / "calib.toml")
+    files = []
+    for n, tr in tracks.items():
+        files.append(tmp_path / f"{n}.npz")
+        np.savez(files[-1], camera=np.array(n), timestamps_ns=tr.t_ns, kp2d=tr.uv_px, conf=tr.conf,
+                 size_wh=np.array([1280, 720]))
+    capsys.readouterr()
+    assert cli(["calibrate", "sync", "--calib", str(tmp_path / "calib.toml"), *map(str, files),
+                "--max-offset-s", "1"]) == 0
+    out = capsys.readouterr().out
+    import re
+
+    m = re.search(r"^  b -> c: ([-+0-9.]+) \(through a: ([-+0-9.]+), off by ([-+0-9.]+)\)$", out, re.M)
+    assert m and abs(float(m.group(1)) + 65.0) < 2.0 and abs(float(m.group(3))) < 2.0, out
+    assert re.search(r"the pairs agree within [01]\.\d ms \(0\.\d frames of a\)$", out, re.M), out
