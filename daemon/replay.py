@@ -691,8 +691,9 @@ def main(args) -> int:
     # SIGTERM (timeout, a job runner) as Ctrl-C: stop, write what was processed (it killed
     # the replay outright: no POSES.npz, the recording cut off); a second Ctrl-C exits at once
     synced = None
-    if args.sync:
-        cfg, synced = sync_pass(cfg, calib, frames=args.sync_frames, ref=args.sync_ref)
+    if getattr(args, "sync", False):  # (a caller's own Namespace may not have the --sync options)
+        cfg, synced = sync_pass(cfg, calib, frames=getattr(args, "sync_frames", SYNC_FRAMES),
+                                ref=getattr(args, "sync_ref", None))
     with _Stop("writing what was processed", log) as st, serve_for_cli(cfg.preview, enabled=args.preview) as preview:
         run = run_replay(cfg, fast=not args.realtime, calibration=calib, out_recording=args.out_recording,
                          max_frames=args.max_frames, preview=preview, stop=st.event)

@@ -427,3 +427,21 @@ def test_pairs_timed_directly_agree_with_offsets_that_add_up_and_name_one_that_d
     m = re.search(r"^  b -> c: ([-+0-9.]+) \(through a: ([-+0-9.]+), off by ([-+0-9.]+)\)$", out, re.M)
     assert m and abs(float(m.group(1)) + 65.0) < 2.0 and abs(float(m.group(3))) < 2.0, out
     assert re.search(r"the pairs agree within [01]\.\d ms \(0\.\d frames of a\)$", out, re.M), out
+
+
+def test_mocapd_replay_sync_runs_the_pass_and_says_what_it_found(tmp_path, capsys):
+    """The command line: `mocapd replay A B --calib C --sync` runs the pass first (here the
+    shipped detector sees nobody in grey frames, so nothing is determined and the videos play
+    as they come) and the summary has a row per camera."""
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.cli import main as cli
+
+    a, b = _rig((64, 48))
+    save_calibration({"a": a, "b": b}, tmp_path / "calib.toml")
+    vids = _grey_videos(tmp_path, ["a", "b"], n=12)
+    capsys.readouterr()
+    rc = cli(["replay", *map(str, vids), "--calib", str(tmp_path / "calib.toml"), "--sync", "--sync-frames", "10",
+              "--out-poses", str(tmp_path / "p.npz"), "--no-outputs"])
+    out = capsys.readouterr().out
+    assert rc == 0 and (tmp_path / "p.npz").exists(), out
+    assert "b time offset" in out and "not determined" in out and "+0.0 ms kept" in out, out
