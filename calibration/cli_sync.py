@@ -117,6 +117,13 @@ def main(args) -> int:
               + ("" if worst <= period else ": the offsets are good to about that, not to a millisecond"))
     if lines:
         print("\n" + "\n".join(lines))
+    top = max(good.values(), default=0.0)
+    if top > 0:
+        # a live camera (v4l2, OAK) takes 0 or less: the same offsets, the latest-stamped at 0
+        every = {ref: 0.0, **good}
+        print(f"\n# for live cameras (0 or less), the same offsets from {max(every, key=every.get)}:")
+        for n, v in every.items():
+            print(f"# [[cameras]] name = {n!r}\ntime_offset_ms = {v - top:.1f}")
     if bad:
         print(f"\nno offset for {', '.join(bad)}: the offsets within {NEAR_BEST:.0%} of the best span more than "
               f"{MAX_AMBIGUITY_PERIODS:g} frames (the person hardly moved, or the views share too few keypoints); record a longer take "

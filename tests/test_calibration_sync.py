@@ -427,6 +427,10 @@ def test_pairs_timed_directly_agree_with_offsets_that_add_up_and_name_one_that_d
     m = re.search(r"^  b -> c: ([-+0-9.]+) \(through a: ([-+0-9.]+), off by ([-+0-9.]+)\)$", out, re.M)
     assert m and abs(float(m.group(1)) + 65.0) < 2.0 and abs(float(m.group(3))) < 2.0, out
     assert re.search(r"the pairs agree within [01]\.\d ms \(0\.\d frames of a\)$", out, re.M), out
+    # and the same offsets for live cameras (0 or less: from b, the latest stamped)
+    live = out.split("for live cameras (0 or less), the same offsets from b:")[1]
+    got = dict(re.findall(r"name = '(\w)'\ntime_offset_ms = ([-0-9.]+)", live))
+    assert float(got["b"]) == 0.0 and abs(float(got["a"]) + 40.0) < 2.0 and abs(float(got["c"]) + 65.0) < 2.0, live
 
 
 def test_mocapd_replay_sync_runs_the_pass_and_says_what_it_found(tmp_path, capsys):
