@@ -1808,7 +1808,8 @@ class Pipeline:
     def _one_view(self, name: str, kp: Keypoints2p5D, calib: dict, ts: int, seq: int) -> Keypoints3D | None:
         """The set's only calibrated view of the person, while the last triangulated set is
         recent (``SINGLE_VIEW_MAX_NS``): its swaps against that set undone, each keypoint on
-        its ray at the point nearest where that set had it (``Components.one_view``). Lifting
+        its ray at the point nearest where that set had it (``Components.one_view``), for the
+        fit's 3D term (its 2D term left out: the points carry it). Lifting
         the one view instead put the body ~8 cm off every other set of a rig whose other
         cameras run at half the rate, and shook the published pose at that rate. None: no
         such set, or too few keypoints placed (then it is lifted)."""
@@ -1823,9 +1824,12 @@ class Pipeline:
             key = f"{name}:{SWAP_GROUP_NAMES[g]}"
             self._swaps[key] = self._swaps.get(key, 0) + 1
         self._one_view_sets[name] = self._one_view_sets.get(name, 0) + 1
+        # no 2D term: the points are on this view's rays already, and through the keypoint filter;
+        # its raw 2D again, alone at the full L2D weight, shook the fit (bench/mixed_rate.py, the
+        # one-view sets' published body 37 -> 25 mm, the acceleration 69 -> 43 mm/frame²)
         return Keypoints3D(timestamp_ns=ts, xyz_m=np.asarray(xyz, dtype=np.float64), conf=c3, frame="world",
                            cameras=(name,), uv_px=np.asarray(uv, np.float64)[None],
-                           uv_conf=np.where(c3 > 0, conf, 0.0)[None], seq=seq)
+                           uv_conf=np.zeros((1, len(c3))), seq=seq)
 
     def _gate_jumps(self, kp3d: Keypoints3D) -> Keypoints3D:
         """Hold out of this frame the 3D keypoints that jumped farther than a body part can

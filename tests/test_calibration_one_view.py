@@ -135,8 +135,8 @@ def _replay(one_view_component: bool, n: int = 30):
 
 def test_a_set_with_one_calibrated_view_is_placed_on_its_rays_by_the_last_triangulated_set():
     """Every odd set (15 of 30) holds cam0 alone: its keypoints go on cam0's rays at the previous set's
-    triangulated depth (within the 2 cm the body walked in a frame), counted per camera and
-    handed to the fit with cam0's view; lifted instead (the fakes' lifting puts them 3 m deep
+    triangulated depth (within the 2 cm the body walked in a frame), counted per camera, and
+    handed to the fit for its 3D term alone; lifted instead (the fakes' lifting puts them 3 m deep
     on the rays) they are 0.4 m to 1 m off."""
     results, st, cams = _replay(True)
     odd = [r for r in results[1:] if _frame(r) % 2]
@@ -146,6 +146,7 @@ def test_a_set_with_one_calibrated_view_is_placed_on_its_rays_by_the_last_triang
         err = np.linalg.norm(r.kp3d.xyz_m - truth, axis=1)
         assert err.max() < 0.025, (r.seq, err.max())
         np.testing.assert_allclose(cams["cam0"].project(r.kp3d.xyz_m), r.kp3d.uv_px[0], atol=1e-6)
+        assert (r.kp3d.uv_conf == 0).all()  # (no 2D term for the fit: the points carry the view's rays)
     assert st["one_view"] == {"cam0": 15}
     even = [r for r in results if not _frame(r) % 2]
     assert all(len(r.kp3d.cameras) == 3 for r in even)
