@@ -212,6 +212,7 @@ class HeldOutView:
         shift = int(round(offset_ms * 1e6))
         self.kps = {k.timestamp_ns + shift: k for k in rec.keypoints.get(name, [])}
         self.ts = np.array(sorted(self.kps), np.int64)
+        self.period_ns = float(np.median(np.diff(self.ts))) if self.ts.size > 1 else 0.0
         if not self.ts.size:
             raise RuntimeError(f"{recording}: no 2D keypoints of {name}")
 
@@ -239,8 +240,7 @@ class HeldOutView:
             return kp.uv_px, kp.conf > self.conf
         if 0 < i < self.ts.size:
             a, b = int(self.ts[i - 1]), int(self.ts[i])
-            period = float(np.median(np.diff(self.ts))) if self.ts.size > 1 else 0.0
-            if b - a <= 2 * period:
+            if b - a <= 2 * self.period_ns:
                 ka, kb = self.kps[a], self.kps[b]
                 w = (t - a) / (b - a)
                 return (1 - w) * ka.uv_px + w * kb.uv_px, (ka.conf > self.conf) & (kb.conf > self.conf)
