@@ -29,7 +29,7 @@ def test_default_config_is_valid_and_complete():
 
 
 #: examples that name the user's own data: valid but for that file (which check-config reports)
-USER_FILES = {"replay.toml": "cameras[0].path"}
+USER_FILES = {"replay.toml": "cameras[0].path", "webcams.toml": "rig.calibration"}
 
 
 @pytest.mark.parametrize("example", sorted((CONFIG_DIR / "examples").glob("*.toml")), ids=lambda p: p.name)
