@@ -18,6 +18,7 @@ published body's keypoints against the reference's, and the published keypoints'
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -44,8 +45,7 @@ def recording(out: Path, step: int) -> Path:
     t0, period = 10_000_000_000, 1e9 / 60
     out.mkdir(parents=True, exist_ok=True)
     with McapRecorder(path) as rec:
-        rec.write_calibration({n: calib[n].__class__(n, calib[n].K, calib[n].dist, calib[n].size_wh, calib[n].R,
-                                                     calib[n].t) for n in VIEWS}, t0)
+        rec.write_calibration({n: dataclasses.replace(calib[n], name=n) for n in VIEWS}, t0)
         for name in VIEWS:
             cap, i = cv2.VideoCapture(str(videos[name])), 0
             every = step if name in SLOW else 1

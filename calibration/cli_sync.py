@@ -29,7 +29,7 @@ def add_parser(sub, number_arg) -> None:
 
 def _tracks(inputs: list[str]):
     """({camera: Track}, {camera: frame size}, the recording's calibration or None)."""
-    from mocapd.calibration.sync import Track
+    from mocapd.calibration.sync import Track, track_of
     from mocapd.daemon.errors import ConfigError
 
     paths = [Path(p).expanduser() for p in inputs]
@@ -40,12 +40,7 @@ def _tracks(inputs: list[str]):
         from mocapd.drivers.recording import first_frame_sizes, read_recording
 
         rec = read_recording(paths[0], images=False)
-        tracks = {}
-        for name, kps in sorted(rec.keypoints.items()):
-            kps = sorted(kps, key=lambda k: k.timestamp_ns)
-            if len(kps) >= 2:
-                tracks[name] = Track(np.array([k.timestamp_ns for k in kps], np.int64),
-                                     np.stack([k.uv_px for k in kps]), np.stack([k.conf for k in kps]))
+        tracks = {name: tr for name, kps in sorted(rec.keypoints.items()) if (tr := track_of(kps)) is not None}
         return tracks, first_frame_sizes(paths[0], list(tracks)), rec.calibration or None
     tracks, sizes = {}, {}
     for p in paths:

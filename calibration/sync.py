@@ -59,6 +59,19 @@ class Track(NamedTuple):
     conf: np.ndarray
 
 
+def track_of(keypoints) -> Track | None:
+    """The Track of one camera's ``Keypoints2p5D`` (any order; a frame time seen twice counted
+    once), or None with fewer than two frames."""
+    by_t: dict[int, object] = {}
+    for kp in keypoints:
+        by_t.setdefault(int(kp.timestamp_ns), kp)
+    if len(by_t) < 2:
+        return None
+    ts = sorted(by_t)
+    return Track(np.array(ts, np.int64), np.stack([by_t[t].uv_px for t in ts]).astype(np.float64),
+                 np.stack([by_t[t].conf for t in ts]).astype(np.float64))
+
+
 class SyncResult(NamedTuple):
     offset_ms: float  # add to the camera's frame times to put them on the reference's clock
     residual_px: float  # mean per-frame median epipolar distance at the offset

@@ -685,7 +685,7 @@ def on_rays(cam: CameraModel, uv: np.ndarray, conf: np.ndarray, prior: np.ndarra
     d = np.concatenate([xn, np.ones((len(xn), 1))], axis=1)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     d_world = d @ cam.R  # (R^T d per row)
-    centre = -cam.R.T @ cam.t
+    centre = cam.center_world
     s = np.sum(d_world * (prior[ok] - centre), axis=1)
     front = s > 0
     idx = np.flatnonzero(ok)[front]

@@ -1816,7 +1816,7 @@ class Pipeline:
         prior = self._swap_prior
         if self.comp.one_view is None or prior is None or not 0 < ts - prior[0] <= SINGLE_VIEW_MAX_NS:
             return None
-        xyz, c3, uv, conf, swapped = self.comp.one_view(calib[name], kp.uv_px, kp.conf, prior[1], SWAP_GROUPS)
+        xyz, c3, uv, _conf, swapped = self.comp.one_view(calib[name], kp.uv_px, kp.conf, prior[1], SWAP_GROUPS)
         c3 = np.asarray(c3, dtype=np.float64)
         if _n_good(c3, self.cfg.fitting.min_conf) < self.cfg.filter.min_tracked_keypoints:
             return None

@@ -473,21 +473,10 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
 def tracks_from_results(results: list[FrameResult], cameras: list[str]) -> dict:
     """{camera: calibration.sync.Track} of each camera's 2D keypoints at its own frame times
     (a frame in several sets counted once; cameras with fewer than two frames left out)."""
-    from mocapd.calibration.sync import Track
+    from mocapd.calibration.sync import track_of
 
-    seen: dict[str, dict[int, object]] = {c: {} for c in cameras}
-    for r in results:
-        for c in cameras:
-            kp = r.keypoints.get(c)
-            if kp is not None:
-                seen[c].setdefault(int(kp.timestamp_ns), kp)
-    tracks = {}
-    for c, by_t in seen.items():
-        if len(by_t) >= 2:
-            ts = sorted(by_t)
-            tracks[c] = Track(np.array(ts, np.int64), np.stack([by_t[t].uv_px for t in ts]).astype(np.float64),
-                              np.stack([by_t[t].conf for t in ts]).astype(np.float64))
-    return tracks
+    tracks = {c: track_of(kp for r in results if (kp := r.keypoints.get(c)) is not None) for c in cameras}
+    return {c: tr for c, tr in tracks.items() if tr is not None}
 
 
 @dataclass
