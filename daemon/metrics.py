@@ -167,6 +167,11 @@ COUNTERS: dict[str, tuple[str, list[str]]] = {
     "mocapd_camera_reconnects": ("camera reconnects", ["camera"]),
     "mocapd_camera_failures": ("camera read/open failures", ["camera"]),
     "mocapd_camera_frames": ("frames delivered by each camera", ["camera"]),
+    "mocapd_person_detections": ("runs of the person detector on a camera's frames (no region to follow yet, "
+                                 "the followed person lost, or another one looked for): each costs about a "
+                                 "tracked frame", ["camera"]),
+    "mocapd_person_losses": ("times a camera's view lost the person it followed (the region's presence below "
+                             "model.min_presence)", ["camera"]),
     "mocapd_sets_fused": ("frame sets fused, by how many camera views they held", ["views"]),
     "mocapd_poses_published": ("poses handed to the sinks", []),
     "mocapd_swaps": ("left/right label swaps of one view undone before triangulation", ["camera", "group"]),
@@ -189,6 +194,8 @@ def counter_values(s: dict) -> dict[str, dict[tuple, float]]:
         out["mocapd_camera_reconnects"][(cam,)] = c.get("reconnects", 0)
         out["mocapd_camera_failures"][(cam,)] = c.get("failures", 0)
         out["mocapd_camera_frames"][(cam,)] = c.get("frames", 0)
+        out["mocapd_person_detections"][(cam,)] = c.get("person_detections", 0)
+        out["mocapd_person_losses"][(cam,)] = c.get("person_losses", 0)
     for n, v in s.get("set_views", {}).items():
         out["mocapd_sets_fused"][(str(n),)] = v
     out["mocapd_poses_published"][()] = s.get("published", 0)
@@ -346,8 +353,13 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     lines.append(f"tracking: {state} ({ratio * 100:.0f}% of frames)")
     rec = {lb["camera"]: v for lb, v in m.get("mocapd_camera_reconnects_total", [])}
     up = {lb["camera"]: v for lb, v in m.get("mocapd_camera_up", [])}
+    lost = {lb["camera"]: v for lb, v in m.get("mocapd_person_losses_total", [])}
+    det = {lb["camera"]: v for lb, v in m.get("mocapd_person_detections_total", [])}
     for cam in sorted(up):
-        lines.append(f"camera {cam}: {'up' if up[cam] else 'DOWN'}, reconnects {int(rec.get(cam, 0))}")
+        line = f"camera {cam}: {'up' if up[cam] else 'DOWN'}, reconnects {int(rec.get(cam, 0))}"
+        if det.get(cam) or lost.get(cam):  # (a model without a person detector runs none)
+            line += f", person lost {int(lost.get(cam, 0))}, detector runs {int(det.get(cam, 0))}"
+        lines.append(line)
     drops = {lb["where"]: v for lb, v in m.get("mocapd_drops_total", [])}
     if drops:
         lines.append("drops: " + ", ".join(f"{k} {int(v)}" for k, v in sorted(drops.items())))

@@ -793,10 +793,15 @@ class _CameraWorker:
         if isinstance(src_stats, dict):  # the driver reconnects on its own: add its counts
             self._driver = (int(src_stats.get("failures", 0)), int(src_stats.get("reconnects", 0)))
         df, dr = getattr(self, "_driver", (0, 0))
+        # the person detector's runs on this camera's frames (no region to follow, the followed one
+        # lost, or another person looked for: each costs about a tracked frame), and its losses
+        det = self.detector
         return {"frames": self.frames, "failures": failures + df, "reconnects": reconnects + dr,
                 "up": self.up, "ended": self.ended, "drops": self.pipe._sync_box.drops.get(self.name, 0),
                 "out_of_order": self.out_of_order, "reanchors": self.reanchors, "error": self.error,
-                "uncalibrated_frames": self.uncalibrated}
+                "uncalibrated_frames": self.uncalibrated,
+                "person_detections": _count(getattr(det, "detections", 0)),
+                "person_losses": _count(getattr(det, "losses", 0))}
 
     @property
     def alive(self) -> bool:
@@ -806,6 +811,11 @@ class _CameraWorker:
         end = time.monotonic() + timeout
         for t in self._threads:
             t.join(max(end - time.monotonic(), 0.0))
+
+
+def _count(v) -> int:
+    """A component's counter, 0 where it keeps none (a fake detector)."""
+    return v if isinstance(v, int) and not isinstance(v, bool) else 0
 
 
 # ------------------------------------------------------------------ pipeline

@@ -1003,3 +1003,42 @@ def test_the_replay_summary_counts_the_frames_a_time_offset_put_before_the_rigs_
     got = dict(summary_rows(run))
     assert got["cam03 before start"].startswith("3 frame(s) before the rig's time 0 skipped")
     assert "cam01 before start" not in got
+
+
+def test_the_scrape_exports_each_cameras_person_detector_runs_and_losses():
+    """A view's person detector runs (each costs about a tracked frame) and the times it lost its
+    person, per camera, from the camera's stats, carried over a reload, on `mocapd status`'s
+    camera line while any is non-zero."""
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    def stats(det, lost):
+        return {"cameras": {"cam01": {"up": True, "person_detections": det, "person_losses": lost},
+                            "cam02": {"up": True}}}
+
+    m1 = PipelineMetrics(lambda: stats(4, 1))
+    m2 = PipelineMetrics(lambda: stats(9, 2))
+    m2.carry_over(m1)
+    s = _samples(m2.registry)
+    assert s[("mocapd_person_detections_total", (("camera", "cam01"),))] == 13
+    assert s[("mocapd_person_losses_total", (("camera", "cam01"),))] == 3
+    lines = format_status(parse_exposition(generate_latest(m2.registry).decode())).splitlines()
+    assert "camera cam01: up, reconnects 0, person lost 3, detector runs 13" in lines
+    assert "camera cam02: up, reconnects 0" in lines
+
+
+def test_a_cameras_stats_count_its_person_detectors_runs_and_losses():
+    """_CameraWorker.stats() reads the detector's own counters; a detector without them counts 0."""
+    from types import SimpleNamespace
+
+    from mocapd.daemon.pipeline import _CameraWorker
+
+    w = _CameraWorker.__new__(_CameraWorker)
+    w.failures = w.reconnects = w.frames = w.out_of_order = w.reanchors = w.uncalibrated = 0
+    w.up, w.ended, w.error, w.name, w.src = True, False, None, "cam01", None
+    w.pipe = SimpleNamespace(_sync_box=SimpleNamespace(drops={}))
+    w.detector = SimpleNamespace(detections=5, losses=2)
+    assert (w.stats()["person_detections"], w.stats()["person_losses"]) == (5, 2)
+    w.detector = object()
+    assert (w.stats()["person_detections"], w.stats()["person_losses"]) == (0, 0)
