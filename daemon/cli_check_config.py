@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import sys
 
-from mocapd.daemon.config import NO_CAMERAS, free_running_note, load_config
+from mocapd.daemon.config import NO_CAMERAS, live_notes, load_config
 from mocapd.daemon.errors import ConfigError, format_problem
 
 
@@ -37,6 +37,6 @@ def main(args) -> int:
                 print(str(e), file=sys.stderr)
             continue
         print(f"{f}: ok (for mocapd replay -c)" if replay else f"{f}: ok")
-        if not replay and (note := free_running_note(cfg)):  # valid, but not what a live rig wants
+        for note in [] if replay else live_notes(cfg):  # valid, but not what a live rig wants
             print(f"{f}: note: {note}", file=sys.stderr)
     return 1 if bad else 0

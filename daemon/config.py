@@ -123,7 +123,8 @@ class RigConfig(Section):
                               "a view whose frame came later is interpolated, keypoint by keypoint, between its "
                               "previous frame and this one (cameras without hardware sync; frames over 100 ms "
                               "apart are left as they are)")
-    max_set_wait_ms: float = Field(40.0, gt=0, description="wait this long for the other views, then emit with gaps")
+    max_set_wait_ms: float = Field(40.0, gt=0, description="wait this long for the other views, then emit with gaps (at least "
+                                   "sync_tolerance_ms; the adaptive window is cut to it)")
     full_parallax_deg: float = Field(15.0, ge=0, lt=180, description="a triangulated keypoint whose views meet at less parallax than this gets a lower confidence, in proportion to its depth information (cameras side by side, a far point, two cameras facing each other)")
     min_parallax_deg: float = Field(3.0, ge=0, lt=180, description="at or below this parallax a keypoint is not triangulated (its depth is undetermined); 0 and 0 turn the check off")
 
@@ -132,6 +133,17 @@ class RigConfig(Section):
         if self.min_parallax_deg > self.full_parallax_deg:
             raise ValueError(f"min_parallax_deg ({self.min_parallax_deg:g}) is above full_parallax_deg "
                              f"({self.full_parallax_deg:g})")
+        return self
+
+    @model_validator(mode="after")
+    def _wait_covers_window(self):
+        # a set goes max_set_wait_ms after its first frame came: a frame its window takes later
+        # than that would come after its set had gone, and be dropped as late, every set
+        if self.sync_tolerance_ms is not None and self.sync_tolerance_ms > self.max_set_wait_ms:
+            raise ValueError(f"sync_tolerance_ms ({self.sync_tolerance_ms:g}) is above max_set_wait_ms "
+                             f"({self.max_set_wait_ms:g}): a set is sent max_set_wait_ms after its first frame, "
+                             "so a frame up to sync_tolerance_ms later would come after its set had gone and be "
+                             "dropped; make max_set_wait_ms at least sync_tolerance_ms")
         return self
 
 
@@ -576,14 +588,15 @@ class Config(Section):
     def sync_tolerance_ms(self) -> float:
         """The frame grouping's tolerance: ``[rig] sync_tolerance_ms``, else the adaptive
         window's fraction of the slowest camera's frame period by its ``fps`` (aligned: 25 ms at
-        30 fps, 12.5 at 60; else half: 16.7, 8.3), at most ADAPTIVE_MAX_MS, where the adaptive
+        30 fps, 12.5 at 60; else half: 16.7, 8.3), at most ADAPTIVE_MAX_MS and ``[rig]
+        max_set_wait_ms`` (a set waits no longer for a frame), where the adaptive
         grouping starts (:class:`~mocapd.drivers.cameras.grouping.FrameGrouper`)."""
         from mocapd.drivers.cameras.grouping import ADAPTIVE_MAX_MS
 
         if self.rig.sync_tolerance_ms is not None:
             return float(self.rig.sync_tolerance_ms)
         return min(1000.0 * self.grouping_window_fraction() / min((c.fps for c in self.cameras), default=60.0),
-                   ADAPTIVE_MAX_MS)
+                   ADAPTIVE_MAX_MS, self.rig.max_set_wait_ms)
 
     def outputs_dir(self) -> Path:
         """The folder relative ``[[outputs]]`` paths (file sinks, DBC files) are taken from:
@@ -1233,6 +1246,30 @@ def free_running_files(cfg: Config) -> list[str]:
     meet (``mocapd replay`` paces them together; realtime files play in step)."""
     files = [c.name for c in cfg.cameras if c.kind in ("video", "images", "mcap") and not c.realtime]
     return files if len(cfg.cameras) > 1 else []
+
+
+def short_wait_note(cfg: Config) -> str | None:
+    """A rig of several cameras whose ``[rig] max_set_wait_ms`` is shorter than the adaptive
+    grouping window its cameras' ``fps`` want (the window is cut to the wait: a frame later
+    than that comes after its set has gone), or None."""
+    from mocapd.drivers.cameras.grouping import ADAPTIVE_MAX_MS
+
+    if len(cfg.cameras) < 2 or cfg.rig.sync_tolerance_ms is not None:
+        return None
+    fps = min(c.fps for c in cfg.cameras)
+    want = min(1000.0 * cfg.grouping_window_fraction() / fps, ADAPTIVE_MAX_MS)
+    if cfg.rig.max_set_wait_ms >= want:
+        return None
+    return (f"rig.max_set_wait_ms ({cfg.rig.max_set_wait_ms:g}) is shorter than the grouping window of "
+            f"{want:.1f} ms that cameras at {fps:g} fps without hardware sync want, and cuts it: views of one "
+            f"moment more than {cfg.rig.max_set_wait_ms:g} ms apart form frame sets of their own (fewer views "
+            "triangulated)")
+
+
+def live_notes(cfg: Config) -> list[str]:
+    """What check-config and the daemon's start say of a valid config that is not what a live
+    rig wants (:func:`free_running_note`, :func:`short_wait_note`)."""
+    return [n for n in (free_running_note(cfg), short_wait_note(cfg)) if n]
 
 
 def free_running_note(cfg: Config) -> str | None:

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from mocapd.daemon.config import CameraConfig, Config, free_running_note
+from mocapd.daemon.config import CameraConfig, Config, live_notes
 from mocapd.daemon.control import PERSON_ACTIONS
 from mocapd.daemon.errors import DeviceError, MocapError
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
@@ -1107,7 +1107,7 @@ class Pipeline:
         log.info("pipeline started: %d camera(s) %s, %s, %d sink(s)%s", len(self.workers), list(self.workers),
                  "multi-view (triangulation)" if self.multiview else "single view (lifting)", len(self._sinks),
                  ", lossless" if self.lossless else "")
-        if not self.data_time and (note := free_running_note(c)):
+        for note in [] if self.data_time else live_notes(c):
             log.warning("%s", note)
         return self
 

@@ -208,6 +208,50 @@ def test_the_adaptive_tolerance_follows_the_slowest_camera_and_stays_bounded():
     assert g.tol_ns == 8 * MS  # (not adaptive: as configured)
 
 
+def test_the_adaptive_window_is_never_wider_than_the_sets_wait():
+    """A set goes max_wait_ms after its first frame came. A 30 fps pair 20 ms apart with a
+    10 ms wait, polled as the pipeline's sync loop does (every quarter of the wait): the
+    three-quarter window (25 ms) took b's frames into sets already sent, and 56 of them were
+    dropped as late; the window is now at most the wait, so every frame goes on (in sets of its
+    own: the wait is too short for such a rig, which check-config and the start say)."""
+    from mocapd.drivers.cameras.grouping import ALIGNED_WINDOW_FRACTION
+
+    g = FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=10, adaptive=True)
+    g.window_fraction = ALIGNED_WINDOW_FRACTION
+    events = sorted([(k * 1000 / 30, "a", k) for k in range(60)] + [(20 + k * 1000 / 30, "b", k) for k in range(60)])
+    sets, t_poll = [], 0.0
+    for t, cam, k in events:
+        while t_poll < t + 5:  # (each frame arrives 5 ms after capture)
+            sets += g.poll(now_ns=int(t_poll * MS))
+            t_poll += 2.5
+        g.push(fr(cam, t, k), now_ns=int((t + 5) * MS))
+    sets += g.flush()
+    assert g.tol_ns == 10 * MS
+    assert g.stats["late"] == 0
+    assert sum(s.frames["a"] is not None for s in sets) == sum(s.frames["b"] is not None for s in sets) == 60
+
+
+def test_a_fixed_window_wider_than_the_sets_wait_is_refused_naming_both_keys():
+    from mocapd.daemon.config import validate_dict
+    from mocapd.daemon.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"rig.*sync_tolerance_ms \(30\) is above max_set_wait_ms \(20\)"):
+        validate_dict({"rig": {"sync_tolerance_ms": 30, "max_set_wait_ms": 20}})
+    assert validate_dict({"rig": {"sync_tolerance_ms": 20, "max_set_wait_ms": 20}}).rig.max_set_wait_ms == 20
+    # the adaptive window starts no wider than the wait either
+    from mocapd.daemon.config import live_notes
+
+    cams = [{"name": n, "kind": "synthetic", "fps": 30} for n in ("a", "b")]
+    cfg = validate_dict({"rig": {"max_set_wait_ms": 10}, "cameras": cams})
+    assert cfg.sync_tolerance_ms() == 10.0
+    # ... and the start and check-config say so (valid, but not what such a rig wants)
+    assert [n for n in live_notes(cfg) if "rig.max_set_wait_ms (10) is shorter than the grouping window of 25.0 ms"
+            in n and "30 fps" in n]
+    assert not live_notes(validate_dict({"cameras": cams}))  # (40 ms: the default covers it)
+    assert not live_notes(validate_dict({"rig": {"max_set_wait_ms": 10}, "cameras": cams[:1]}))
+    assert not live_notes(validate_dict({"rig": {"max_set_wait_ms": 10, "sync_tolerance_ms": 5}, "cameras": cams}))
+
+
 def test_the_pipeline_groups_adaptively_unless_the_rig_gives_a_tolerance():
     import dataclasses
 

@@ -140,7 +140,7 @@ class FrameGrouper:
         """One more frame of ``camera`` at ``ts``: its interval noted, the tolerance made
         ``window_fraction`` of the slowest camera's median interval (half: every set then takes
         each camera's nearest frame however the free-running cameras' phases lie), at most
-        ADAPTIVE_MAX_MS."""
+        ADAPTIVE_MAX_MS and the wait (``max_wait_ms``)."""
         last = self._last_ts.get(camera)
         self._last_ts[camera] = ts
         if last is None or ts <= last:
@@ -150,7 +150,9 @@ class FrameGrouper:
         if len(d) >= ADAPTIVE_MIN_INTERVALS:  # (only this camera's median can have changed)
             self._median[camera] = sorted(d)[len(d) // 2]
         if len(self._median) == len(self.names):
-            self.tol_ns = min(int(max(self._median.values()) * self.window_fraction), int(ADAPTIVE_MAX_MS * 1e6))
+            # (and no wider than the wait: a frame later than that comes after its set has gone)
+            self.tol_ns = min(int(max(self._median.values()) * self.window_fraction), int(ADAPTIVE_MAX_MS * 1e6),
+                              self.wait_ns)
 
     def poll(self, now_ns: int | None = None) -> list[FrameSet]:
         """Every set that is ready at ``now_ns`` (host clock; default now), oldest first."""
