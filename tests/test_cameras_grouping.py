@@ -231,6 +231,58 @@ def test_the_adaptive_window_is_never_wider_than_the_sets_wait():
     assert sum(s.frames["a"] is not None for s in sets) == sum(s.frames["b"] is not None for s in sets) == 60
 
 
+def _lagging_pair(g, lag_b_ms, n=90, period_ms=1000 / 30, phase_ms=5.0, b_dead_after=None):
+    """Free-running "a" and "b" (``phase_ms`` after it), "a"'s frames arriving 5 ms after their
+    stamps and "b"'s ``lag_b_ms`` after theirs (a slower USB pipeline, or a time_offset_ms that
+    moved its stamps back to the moment its frames show), polled as the sync loop does: every
+    set, and when each was sent (host ms)."""
+    events = sorted([(k * period_ms + 5, "a", k * period_ms, k) for k in range(n)]
+                    + [(phase_ms + k * period_ms + lag_b_ms, "b", phase_ms + k * period_ms, k) for k in range(n)
+                       if b_dead_after is None or k < b_dead_after])  # fmt: skip
+    sets, t_poll, step = [], 0.0, max(g.wait_ns / MS * 0.25, 2.0)
+    for arrival, cam, t, k in events:
+        while t_poll < arrival:
+            sets += [(s, t_poll) for s in g.poll(now_ns=int(t_poll * MS))]
+            t_poll += step
+        g.push(fr(cam, t, k), now_ns=int(arrival * MS))
+    while t_poll < events[-1][0] + 1000:
+        sets += [(s, t_poll) for s in g.poll(now_ns=int(t_poll * MS))]
+        t_poll += step
+    return sets
+
+
+def test_a_camera_whose_frames_arrive_later_than_the_others_still_joins_their_sets():
+    """The set's wait counts from when each missing camera's frame of that moment can come (the
+    anchor's stamp plus that camera's own arrival lag), not from when the anchor's came. A
+    camera 60 ms slower than the other had every frame dropped as late (40 ms wait): none of its
+    views was ever triangulated; now every set is whole, sent ~the extra lag later."""
+    g = FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=40, adaptive=True)
+    g.window_fraction = 0.75
+    sets = _lagging_pair(g, 65.0)[5:]
+    assert g.stats["late"] <= 1  # (b's first frame: its lag was not known yet)
+    assert all(s.complete for s, _ in sets), sum(s.complete for s, _ in sets)
+    assert max(sent - s.frames["a"].timestamp_ns / MS for s, sent in sets) < 65 + 40 + 10
+    for lag in (5.0, 30.0):  # (as before where the lags are alike)
+        g = FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=40, adaptive=True)
+        assert all(s.complete for s, _ in _lagging_pair(g, lag)[5:])
+
+
+def test_a_slow_camera_that_stops_delays_the_others_by_its_lag_and_the_wait_at_most():
+    from mocapd.drivers.cameras.grouping import MAX_LAG_MS
+
+    g = FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=40, adaptive=True)
+    sets = _lagging_pair(g, 65.0, b_dead_after=40)
+    after = [(s, sent) for s, sent in sets if s.frames["a"] is not None and s.frames["a"].seq >= 45]
+    assert after and all(s.frames["b"] is None for s, _ in after)
+    delays = [sent - s.frames["a"].timestamp_ns / MS for s, sent in after]
+    assert max(delays) <= 65 + 40 + 10 and min(delays) >= 40
+    # a lag beyond MAX_LAG_MS is not waited for beyond it (its frames then miss their sets)
+    g = FrameGrouper(["a", "b"], tolerance_ms=8, max_wait_ms=40, adaptive=True)
+    sets = _lagging_pair(g, 400.0, b_dead_after=40)
+    after = [(s, sent) for s, sent in sets if s.frames["a"] is not None and s.frames["a"].seq >= 60]
+    assert max(sent - s.frames["a"].timestamp_ns / MS for s, sent in after) <= MAX_LAG_MS + 40 + 10
+
+
 def test_a_fixed_window_wider_than_the_sets_wait_is_refused_naming_both_keys():
     from mocapd.daemon.config import validate_dict
     from mocapd.daemon.errors import ConfigError
@@ -312,3 +364,43 @@ def test_the_pipeline_measures_the_spread_of_its_multi_view_sets():
     h = pipe.metrics.set_spread.collect()[0].samples
     count = next(s.value for s in h if s.name.endswith("_count"))
     assert count == pipe.stats()["set_views"].get(2, 0) > 0
+
+
+def test_the_live_pipeline_triangulates_a_camera_whose_frames_arrive_70_ms_after_the_others():
+    """Live fake cameras ticking together, cam1's frames stamped 70 ms before they are delivered
+    (a slow camera whose time_offset_ms moved its stamps back to the moment they show): its
+    views join their sets (before: the 40 ms wait from the other view's arrival had gone, and
+    its frames were dropped as late, the rig lifting cam0 alone)."""
+    import dataclasses
+    import time
+
+    from mocapd.daemon.pipeline import Pipeline
+    from tests.daemon_fakes import FakeRig, config, make_components
+
+    rig = FakeRig(fps=50)
+    open_camera = rig.open_camera
+
+    def lagging(cfg, model=None):
+        cam = open_camera(cfg, model)
+        if cfg.name == "cam1":
+            read = cam.read
+
+            def late(timeout):
+                f = read(timeout)
+                return None if f is None else dataclasses.replace(f, timestamp_ns=f.timestamp_ns - 70 * MS)
+
+            cam.read = late
+        return cam
+
+    rig.open_camera = lagging
+    comp = dataclasses.replace(make_components(rig), make_grouper=FrameGrouper)
+    pipe = Pipeline(config(2), comp)
+    pipe.start()
+    try:
+        time.sleep(2.0)
+        st = pipe.stats()
+    finally:
+        pipe.stop(2)
+    views = st["set_views"]
+    assert views.get(2, 0) >= 3 * views.get(1, 0) and views.get(2, 0) >= 20, (views, st["drops"])
+    assert st["drops"]["group_late:cam1"] <= 3, st["drops"]

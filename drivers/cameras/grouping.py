@@ -5,9 +5,12 @@
 holds, for every configured camera, the frame whose timestamp is within
 ``tolerance_ms`` of the set's earliest frame, or ``None`` (a gap). A camera's
 slot is a definite gap as soon as that camera has delivered a later frame;
-otherwise the grouper waits for it at most ``max_wait_ms`` after the set's
-first frame arrived (host clock), then emits the set with the gap — so a dead
-camera delays the others by at most ``max_wait_ms`` and never stops them.
+otherwise the grouper waits for it at most ``max_wait_ms`` after its frame of that
+moment can come (host clock): the set's first frame's arrival, or, for a camera whose
+frames arrive later after their stamps than that one's (a slower pipeline, a stamp moved
+back by ``time_offset_ms``), the set's stamp plus that camera's own arrival lag (median of
+its last LAG_FRAMES, at most MAX_LAG_MS); then it emits the set with the gap — so a dead
+camera delays the others by at most its lag plus ``max_wait_ms`` and never stops them.
 
 Frames that arrive after their set was emitted are dropped and counted
 (``stats["late"]``): a frame at or before the last one its camera gave to a set, or, where
@@ -51,6 +54,11 @@ ADAPTIVE_MAX_MS = 33.4
 #: frames), or three quarters where the views are brought to their set's time afterwards
 ADAPTIVE_WINDOW_FRACTION = 0.5
 ALIGNED_WINDOW_FRACTION = 0.75
+#: how late after its stamp a camera's frame may arrive and still be waited for (the lag each
+#: camera's frames show, median of its last LAG_FRAMES, counted up to this): USB webcams and
+#: their drivers differ by tens of ms, and a time_offset_ms moves a stamp back by as much
+MAX_LAG_MS = 100.0
+LAG_FRAMES = 15
 
 
 @dataclass(frozen=True)
@@ -99,6 +107,11 @@ class FrameGrouper:
         self._last_ts: dict[str, int] = {}
         self._intervals: dict[str, deque[int]] = {n: deque(maxlen=15) for n in self.names}
         self._median: dict[str, int] = {}  # each camera's median interval, once it has enough
+        # each camera's arrival lag (host time at push minus its stamp), its last LAG_FRAMES, and
+        # their median, clamped to [0, MAX_LAG_MS]: a set waits for a camera from when its frame
+        # of that moment can come (replay passes file time: 0)
+        self._lags: dict[str, deque[int]] = {n: deque(maxlen=LAG_FRAMES) for n in self.names}
+        self._lag: dict[str, int] = {}
         self.wait_ns = int(max_wait_ms * 1e6)
         self._q: dict[str, deque[tuple[Frame, int]]] = {n: deque(maxlen=max_pending) for n in self.names}
         # per camera, the time up to which its frames are decided: its last frame in a set,
@@ -120,6 +133,9 @@ class FrameGrouper:
                 return
             if self.adaptive:
                 self._adapt(frame.camera, frame.timestamp_ns)
+            lags = self._lags[frame.camera]
+            lags.append(now - frame.timestamp_ns)
+            self._lag[frame.camera] = min(max(sorted(lags)[len(lags) // 2], 0), int(MAX_LAG_MS * 1e6))
             done = self._decided[frame.camera]
             if done is not None and frame.timestamp_ns <= done:
                 self.stats["late"] += 1
@@ -166,6 +182,7 @@ class FrameGrouper:
                 anchor, arrived = min(heads)
                 members: dict[str, Frame | None] = {}
                 undecided = False
+                due = arrived  # when the last missing view of this moment can come
                 for n in self.names:
                     q = self._q[n]
                     if q and q[0][0].timestamp_ns <= anchor + self.tol_ns:
@@ -175,7 +192,8 @@ class FrameGrouper:
                     else:
                         members[n] = None
                         undecided = True
-                if undecided and now - arrived < self.wait_ns:
+                        due = max(due, anchor + self._lag.get(n, 0))
+                if undecided and now - due < self.wait_ns:
                     break
                 for n, f in members.items():
                     if f is not None:
@@ -204,6 +222,8 @@ class FrameGrouper:
             if camera in self._q:
                 self._q[camera].clear()
             self._last_ts.pop(camera, None)  # (its next interval is not across the jump)
+            self._lags[camera].clear()  # (nor its lag: the new clock's)
+            self._lag.pop(camera, None)
             self._decided = dict.fromkeys(self.names)
 
     def flush(self) -> list[FrameSet]:
