@@ -6,8 +6,10 @@
 
 Prints each camera's offset against the reference (the first, or ``--ref``), as the
 ``time_offset_ms`` its ``[[cameras]]`` entry takes (see :mod:`mocapd.calibration.sync`). Exit
-status 1 when an offset could not be determined (the person hardly moved, or the views share
-too few keypoints), naming the camera; its line is then left out of the TOML lines.
+status 1 when an offset could not be determined, naming the camera and why (the person hardly
+moved, or the views share too few keypoints; fewer than ``MIN_FRAMES`` frames with the person in
+both views; the best score at the last offset searched, ``--max-offset-s``); its line is then left
+out of the TOML lines.
 """
 
 from __future__ import annotations
@@ -61,12 +63,7 @@ def _tracks(inputs: list[str]):
 
 def main(args) -> int:
     from mocapd.calibration.formats import load_calibration
-    from mocapd.calibration.sync import (
-        MAX_AMBIGUITY_PERIODS,
-        NEAR_BEST,
-        estimate_offset,
-        pair_checks,
-    )
+    from mocapd.calibration.sync import MIN_FRAMES, estimate_offset, pair_checks
     from mocapd.daemon.errors import ConfigError
 
     tracks, sizes, calib = _tracks(args.inputs)
@@ -99,7 +96,7 @@ def main(args) -> int:
             lines.append(f"# [[cameras]] name = {n!r}\ntime_offset_ms = {r.offset_ms:.1f}")
             good[n] = r.offset_ms
         else:
-            bad.append(n)
+            bad.append((n, r))
     checks = pair_checks(cams, tracks, good, max_offset_s=args.max_offset_s, min_conf=args.min_conf)
     if checks:
         # the offsets are relative: a pair not through the reference must agree with them
@@ -120,8 +117,14 @@ def main(args) -> int:
         for n, v in every.items():
             print(f"# [[cameras]] name = {n!r}\ntime_offset_ms = {v - top:.1f}")
     if bad:
-        print(f"\nno offset for {', '.join(bad)}: the offsets within {NEAR_BEST:.0%} of the best span more than "
-              f"{MAX_AMBIGUITY_PERIODS:g} frames (the person hardly moved, or the views share too few keypoints); record a longer take "
-              "with clear movement")
+        print()
+        for n, r in bad:  # (each with its own reason and what to do about it)
+            if r.frames < MIN_FRAMES or not np.isfinite(r.offset_ms):
+                todo = f"both {ref} and {n} must see the person"
+            elif r.at_edge:
+                todo = "a larger --max-offset-s searches further"
+            else:
+                todo = "record a longer take with clear movement"
+            print(f"no offset for {n}: {r.problem}; {todo}")
         return 1
     return 0

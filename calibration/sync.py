@@ -17,7 +17,8 @@ the Pose2Sim demo.) A person who
 stands still gives every offset the same score: ``ambiguity_ms`` is the span of the offsets
 scored within :data:`NEAR_BEST` of the best one, how sharply the offset is determined; an
 estimate is not to be trusted when it spans more than :data:`MAX_AMBIGUITY_PERIODS` frame
-periods or fewer than :data:`MIN_FRAMES` frames were scored.
+periods, fewer than :data:`MIN_FRAMES` frames were scored, or the best score is the first or
+last offset searched (the true offset may lie beyond ``max_offset_s``); ``problem`` says which.
 
 Sign: ``offset_ms`` is what to add to the other camera's frame times to put them on the
 reference camera's clock, which is ``[[cameras]] time_offset_ms`` (a camera whose recording
@@ -78,11 +79,25 @@ class SyncResult(NamedTuple):
     frames: int  # frames scored at the offset
     ambiguity_ms: float  # the span of the offsets scored within NEAR_BEST of the best
     period_ms: float  # the camera's frame period (the grid's step)
+    #: the best score was the first or last offset searched (the scores may fall further on)
+    at_edge: bool = False
 
     @property
     def reliable(self) -> bool:
-        return (self.frames >= MIN_FRAMES and np.isfinite(self.offset_ms)
-                and self.ambiguity_ms <= MAX_AMBIGUITY_PERIODS * self.period_ms)
+        return self.problem is None
+
+    @property
+    def problem(self) -> str | None:
+        """Why the offset is not to be trusted, in words (None: it is)."""
+        if self.frames < MIN_FRAMES or not np.isfinite(self.offset_ms):
+            return f"{self.frames} frame(s) with the person seen in both views (at least {MIN_FRAMES})"
+        if self.at_edge:
+            return (f"the best score, at {self.offset_ms:+.1f} ms, is the last one searched: the camera may be "
+                    "further off")
+        if not self.ambiguity_ms <= MAX_AMBIGUITY_PERIODS * self.period_ms:
+            return (f"the offsets within {NEAR_BEST:.0%} of the best span {self.ambiguity_ms:.1f} ms, more than "
+                    f"{MAX_AMBIGUITY_PERIODS:g} frames (the person hardly moved, or the views share too few keypoints)")
+        return None
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -203,7 +218,10 @@ def estimate_offset(ref: CameraModel, ref_track: Track, cam: CameraModel, track:
             off += 0.5 * step * (cm - cp) / curv
             res = float(c0 - (cm - cp) ** 2 / (8 * curv))
     near = grid[costs <= costs[i] * (1 + NEAR_BEST)]
-    return SyncResult(off / 1e6, res, n, float(near.max() - near.min()) / 1e6, step / 1e6)
+    # the best at the first or last offset searched is no minimum: the true offset may lie
+    # beyond --max-offset-s (it was taken as that edge, with a span of 0)
+    return SyncResult(off / 1e6, res, n, float(near.max() - near.min()) / 1e6, step / 1e6,
+                      at_edge=i in (0, len(grid) - 1))
 
 
 class PairCheck(NamedTuple):

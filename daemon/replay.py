@@ -501,8 +501,7 @@ class SyncPass:
                                                 f"person: span {r.ambiguity_ms:.1f} ms, {r.residual_px:.1f} px "
                                                 f"epipolar, {r.frames} frames)"))
             else:
-                out.append((f"{n} time offset", f"not determined ({r.frames} frames; the person hardly moved or the "
-                                                f"views share too few keypoints): {self.applied[n]:+.1f} ms kept"))
+                out.append((f"{n} time offset", f"not determined ({r.problem}): {self.applied[n]:+.1f} ms kept"))
         if self.checks:  # the other pairs timed directly: how far the offsets can be trusted
             worst = max(self.checks, key=lambda c: abs(c.off_ms))
             frames = f" ({abs(worst.off_ms) / self.period_ms:.1f} frames)" if self.period_ms > 0 else ""
@@ -560,8 +559,8 @@ def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAME
         if r.reliable:
             applied[n] = round(lent[n] + r.offset_ms, 1)
         else:
-            log.warning("--sync: no time offset for %s (the person hardly moved in the first %d frame sets, or the "
-                        "views share too few keypoints): it keeps %+.1f ms", n, frames, lent[n])
+            log.warning("--sync: no time offset for %s from the first %d frame sets (%s): it keeps %+.1f ms", n,
+                        run.frames, r.problem, lent[n])
     determined = {n: r.offset_ms for n, r in found.items() if r.reliable}
     checks = pair_checks(cams, tracks, determined)
     period = float(np.median(np.diff(tracks[ref].t_ns))) / 1e6 if ref in tracks else 0.0

@@ -71,6 +71,47 @@ def test_a_person_standing_still_gives_no_offset():
     assert not r.reliable and r.ambiguity_ms > 2 * 1000 / FPS
 
 
+def test_an_offset_beyond_the_offsets_searched_is_not_taken_for_the_last_one():
+    """b's file starts 300 ms after a's. Searched within 0.2 s, the best score is the last
+    offset searched (the scores still fall beyond it): not an offset (it was taken as +200 ms,
+    span 0, exit 0), and the reason says the camera may be further off. Searched within 0.5 s,
+    +300 ms comes back."""
+    a, b = _rig()
+    t = np.arange(240) / FPS
+    ta, tb = _track(a, t, t * 1e9), _track(b, t, t * 1e9 - 300e6, seed=1)
+    near = estimate_offset(a, ta, b, tb, max_offset_s=0.2)
+    assert not near.reliable, near
+    assert "last one searched" in near.problem and "further off" in near.problem, near.problem
+    far = estimate_offset(a, ta, b, tb, max_offset_s=0.5)
+    assert far.reliable and far.problem is None and abs(far.offset_ms - 300.0) < 2.0, far
+
+
+def test_a_view_that_never_sees_the_person_is_not_said_to_be_still(tmp_path, capsys):
+    """Camera b saw nobody (a black video: every confidence 0): `calibrate sync` names it with
+    that reason (no frame with the person in both views), not the ambiguity of a person
+    standing still, and exits 1."""
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.cli import main as cli
+
+    a, b = _rig()
+    t = np.arange(120) / FPS
+    tracks = {"a": _track(a, t, t * 1e9), "b": _track(b, t, t * 1e9, seed=1)}
+    tracks["b"] = tracks["b"]._replace(conf=np.zeros_like(tracks["b"].conf))
+    r = estimate_offset(a, tracks["a"], b, tracks["b"], max_offset_s=1.0)
+    assert not r.reliable and r.frames == 0 and "0 frame(s)" in r.problem and "hardly moved" not in r.problem
+    save_calibration({"a": a, "b": b}, tmp_path / "calib.toml")
+    files = []
+    for n, tr in tracks.items():
+        files.append(tmp_path / f"{n}.npz")
+        np.savez(files[-1], camera=np.array(n), timestamps_ns=tr.t_ns, kp2d=tr.uv_px, conf=tr.conf,
+                 size_wh=np.array([1280, 720]))
+    capsys.readouterr()
+    assert cli(["calibrate", "sync", "--calib", str(tmp_path / "calib.toml"), *map(str, files)]) == 1
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith("no offset for b"))
+    assert "0 frame(s)" in line and "hardly moved" not in line, out
+
+
 def test_frame_times_that_do_not_increase_are_refused():
     a, b = _rig()
     t = np.arange(20) / FPS
