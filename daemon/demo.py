@@ -336,11 +336,13 @@ def main(args) -> int:
     synced = None
     sync = getattr(args, "sync", None)
     if multiview and sync is not False:
+        from mocapd.calibration.sync import MIN_FRAMES
         from mocapd.daemon.replay import SYNC_FRAMES, sync_pass
 
-        print(f"finding the views' time offsets from the person ({len(used)} views, the first "
-              f"{args.max_frames or SYNC_FRAMES} frame sets) ...", flush=True)
-        cfg, synced = sync_pass(cfg, calib, frames=args.max_frames or SYNC_FRAMES)
+        print(f"finding the views' time offsets from the person ({len(used)} views) ...", flush=True)
+        # (over the sets replayed, but never fewer than an offset needs)
+        cfg, synced = sync_pass(cfg, calib, frames=max(args.max_frames, MIN_FRAMES) if args.max_frames else SYNC_FRAMES)
+        print(f"  timed over the first {synced.frames} frame sets", flush=True)
     elif sync:
         print("mocapd demo: --sync needs several views (--multiview or --views)", file=sys.stderr)
         return 2

@@ -83,7 +83,7 @@ def add_arguments(p) -> None:
                         "(a pass over the first --sync-frames frame sets, as `calibrate sync`), then replay "
                         "with those offsets")
     p.add_argument("--sync-frames", type=int, default=SYNC_FRAMES, metavar="N",
-                   help=f"frame sets the --sync pass looks at (default {SYNC_FRAMES})")
+                   help=f"frame sets the --sync pass looks at (default {SYNC_FRAMES}; at least 10)")
     p.add_argument("--sync-ref", default=None, metavar="CAMERA",
                    help="the camera --sync times the others against (default: the first)")
     p.add_argument("--preview", action="store_true", help="serve the live preview page while replaying")
@@ -519,8 +519,8 @@ def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAME
     found (added to what the config lent it, the pass's own timeline), and what was found. A
     camera whose offset is not determined keeps its offset (the summary says so). Raises
     ConfigError when the inputs cannot be synchronised this way: not videos, one camera, no
-    calibration, an unknown ``ref``."""
-    from mocapd.calibration.sync import estimate_offset, pair_checks
+    calibration, an unknown ``ref``, fewer ``frames`` than an offset needs (``sync.MIN_FRAMES``)."""
+    from mocapd.calibration.sync import MIN_FRAMES, estimate_offset, pair_checks
 
     names = [c.name for c in cfg.cameras]
     if any(c.kind != "video" for c in cfg.cameras):
@@ -533,8 +533,9 @@ def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAME
     ref = ref or names[0]
     if ref not in names:
         raise ConfigError(f"--sync-ref {ref!r}: not one of the inputs ({', '.join(names)})")
-    if frames < 2:
-        raise ConfigError(f"--sync-frames {frames}: at least 2")
+    if frames < MIN_FRAMES:  # (a pass over fewer could never determine an offset)
+        raise ConfigError(f"--sync-frames {frames}: at least {MIN_FRAMES} (an offset is found from "
+                          f"{MIN_FRAMES} frames or more that both views saw the person in)")
     probe = cfg.model_copy(update={"outputs": [], "cameras": [c.model_copy(update={"realtime": False})
                                                                for c in cfg.cameras]})
     log.info("--sync: finding the videos' time offsets from the first %d frame sets", frames)

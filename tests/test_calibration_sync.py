@@ -377,6 +377,9 @@ def test_replay_sync_refuses_what_it_cannot_synchronise(tmp_path):
         sync_pass(cfg, calib, ref="c", components=comp)
     with pytest.raises(ConfigError, match="--sync-frames 1"):
         sync_pass(cfg, calib, frames=1, components=comp)
+    # (an offset needs 10 frames in common: a pass over 9 sets ran and could never find one)
+    with pytest.raises(ConfigError, match="--sync-frames 9: at least 10"):
+        sync_pass(cfg, calib, frames=9, components=comp)
     one = replay_config([tmp_path / "a.avi"], outputs=False)
     with pytest.raises(ConfigError, match="--sync: two videos or more"):
         sync_pass(one, calib, components=comp)

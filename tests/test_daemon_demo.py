@@ -201,6 +201,46 @@ def test_demo_draws_a_downscaled_video_through_the_calibration_at_its_size(tmp_p
         assert (want & _dilated(drawn)).sum() > 0.98 * want.sum()
 
 
+@pytest.mark.parametrize("max_frames, timed", [(None, 12), (5, 10)])
+def test_demo_with_several_views_says_over_how_many_sets_it_timed_them(tmp_path, monkeypatch, capsys,
+                                                                      max_frames, timed):
+    """`mocapd demo --multiview` on two 12-frame views (pipeline fakes behind the real video
+    source): the sync pass says the frame sets it looked at, 12 (it said "the first 600"), and
+    with --max-frames 5 it looks at the 10 an offset needs (5 could never determine one) while
+    the replay still stops after 5."""
+    from mocapd.calibration import formats
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.daemon import replay
+    from mocapd.drivers.cameras import open_camera
+
+    cams = {n: CameraModel.from_fov(n, (64, 48), 60.0).look_at(np.array([3.0 * np.sin(az), 1.2, 3.0 * np.cos(az)]),
+                                                               np.array([0.0, 1.0, 0.0]))
+            for n, az in (("cam01", 0.0), ("cam02", 1.2))}
+    vids = [write_video(tmp_path / f"{n}.avi", [np.full((48, 64, 3), i, np.uint8) for i in range(12)], 30)
+            for n in cams]
+    real_replay, runs = replay.run_replay, []
+
+    def faked_replay(cfg, **kw):
+        comp = make_components(FakeRig(), [FakeSink(queue_len=100)])
+        comp.open_camera = open_camera
+        kw.pop("out_recording", None), kw.pop("components", None)  # (the fakes, no recorder)
+        runs.append(real_replay(cfg, components=comp, **kw))
+        return runs[-1]
+
+    monkeypatch.setattr(replay, "run_replay", faked_replay)
+    monkeypatch.setattr(demo, "missing_parts", lambda *a: [])
+    monkeypatch.setattr(demo, "_fetch", lambda: (tmp_path, vids))
+    monkeypatch.setattr(formats, "import_qca", lambda path: dict(cams))
+    args = argparse.Namespace(multiview=True, views=None, config=None, out=str(tmp_path / "out"), realtime=False,
+                              max_frames=max_frames, no_preview=True, no_video=True, sync=None)
+    capsys.readouterr()
+    assert demo.main(args) == 0
+    out = capsys.readouterr().out
+    assert f"timed over the first {timed} frame sets" in out and "600 frame sets" not in out, out
+    sync_run, played = runs
+    assert sync_run.frames == timed and played.frames == (max_frames or 12)
+
+
 def _dilated(mask):
     return cv2.dilate(mask.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
 
