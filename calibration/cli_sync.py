@@ -42,6 +42,10 @@ def _tracks(inputs: list[str]):
         from mocapd.drivers.recording import first_frame_sizes, read_recording
 
         rec = read_recording(paths[0], images=False)
+        if not any(rec.keypoints.values()):
+            raise ConfigError(f"{paths[0]}: no 2D keypoints in this recording (a `mocapd record` take holds frames "
+                              f"only): `mocapd replay {paths[0]} --out-poses P.npz --out-recording KP.mcap` records "
+                              "them, then give KP.mcap")
         tracks = {name: tr for name, kps in sorted(rec.keypoints.items()) if (tr := track_of(kps)) is not None}
         return tracks, first_frame_sizes(paths[0], list(tracks)), rec.calibration or None
     tracks, sizes = {}, {}

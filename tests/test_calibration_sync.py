@@ -253,6 +253,26 @@ def test_calibrate_sync_reads_a_recordings_keypoints_and_calibration(tmp_path, c
     assert "name = 'b'\ntime_offset_ms = 60." in out and "name = 'c'" not in out
 
 
+def test_calibrate_sync_on_a_take_without_keypoints_says_how_to_get_them(tmp_path, capsys):
+    """A `mocapd record` take holds frames and the calibration, no 2D keypoints: `calibrate
+    sync` names the file and the replay that records them (it said "two cameras or more are
+    needed (got none with keypoints)")."""
+    from mocapd.daemon.cli import main as cli
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder
+
+    a, b = _rig()
+    with McapRecorder(tmp_path / "take.mcap") as rec:
+        rec.write_calibration({"a": a, "b": b}, 0)
+        for i in range(3):
+            for n in "ab":
+                rec.write_frame(Frame(n, np.zeros((72, 128, 3), np.uint8), 10**9 + i * 16_666_667, seq=i))
+    capsys.readouterr()
+    assert cli(["calibrate", "sync", str(tmp_path / "take.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert "take.mcap" in err and "no 2D keypoints" in err and "--out-recording" in err, err
+
+
 # ------------------------------------------------------------------ replay --sync
 class _SeenDetector:
     """A detector that sees what a camera of ``rig`` filmed: the moving body at the moment its
