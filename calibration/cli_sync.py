@@ -71,6 +71,7 @@ def main(args) -> int:
     from mocapd.daemon.errors import ConfigError
 
     tracks, sizes, calib = _tracks(args.inputs)
+    from_recording = Path(args.inputs[0]).suffix.lower() == ".mcap"
     if args.calib:
         calib = load_calibration(args.calib)
     if not calib:
@@ -85,7 +86,9 @@ def main(args) -> int:
     if ref not in tracks:
         raise ConfigError(f"--ref {ref!r}: no keypoints of that camera (have {names})")
     cams = {n: calib[n].for_image_size(tuple(sizes[n])) if sizes.get(n) else calib[n] for n in names}
-    print(f"offsets against {ref} (add to each camera's frame times: [[cameras]] time_offset_ms)")
+    # (a recording's stamps already carry its cameras' offsets: what is found is on top of them)
+    recorded = " on top of any time_offset_ms it was recorded with" if from_recording else ""
+    print(f"offsets against {ref} (add to each camera's frame times: [[cameras]] time_offset_ms{recorded})")
     # (span: how far apart the offsets scoring within NEAR_BEST of the best lie; 0: sharper than a frame)
     print(f"  {'camera':<12} {'offset ms':>10} {'span ms':>8} {'residual px':>12} {'frames':>7}")
     bad, lines, good = [], [], {}

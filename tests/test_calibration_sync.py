@@ -250,6 +250,8 @@ def test_calibrate_sync_reads_a_recordings_keypoints_and_calibration(tmp_path, c
     rows = {ln.split()[0]: ln for ln in out.splitlines() if ln.startswith("  ") and ln.split()[0] in "bc"}
     assert abs(float(rows["b"].split()[1]) - 60.0) < 2.0, out
     assert "not determined" in rows["c"] and "no offset for c" in out
+    # a recording's stamps already carry the time_offset_ms its cameras were recorded with
+    assert "on top of any time_offset_ms it was recorded with" in out.splitlines()[0], out
     assert "name = 'b'\ntime_offset_ms = 60." in out and "name = 'c'" not in out
 
 
