@@ -90,7 +90,7 @@ class SyncResult(NamedTuple):
     def problem(self) -> str | None:
         """Why the offset is not to be trusted, in words (None: it is)."""
         if self.frames < MIN_FRAMES or not np.isfinite(self.offset_ms):
-            return f"{self.frames} frame(s) with the person seen in both views (at least {MIN_FRAMES})"
+            return f"{self.frames} frame(s) with the person seen in both views, fewer than {MIN_FRAMES}"
         if self.at_edge:
             return (f"the best score, at {self.offset_ms:+.1f} ms, is the last one searched: the camera may be "
                     "further off")
