@@ -6,8 +6,10 @@
 
 Prints each camera's offset against the reference (the first, or ``--ref``), as the
 ``time_offset_ms`` its ``[[cameras]]`` entry takes (see :mod:`mocapd.calibration.sync`). Exit
-status 1 when an offset could not be determined (the person hardly moved, or the views share
-too few keypoints), naming the camera; its line is then left out of the TOML lines.
+status 1 when an offset could not be determined, naming the camera and why (the person hardly
+moved, or the views share too few keypoints; fewer than ``MIN_FRAMES`` frames with the person in
+both views; the best score at the last offset searched, ``--max-offset-s``); its line is then left
+out of the TOML lines.
 """
 
 from __future__ import annotations
@@ -40,6 +42,10 @@ def _tracks(inputs: list[str]):
         from mocapd.drivers.recording import first_frame_sizes, read_recording
 
         rec = read_recording(paths[0], images=False)
+        if not any(rec.keypoints.values()):
+            raise ConfigError(f"{paths[0]}: no 2D keypoints in this recording (a `mocapd record` take holds frames "
+                              f"only): `mocapd replay {paths[0]} --out-poses P.npz --out-recording KP.mcap` records "
+                              "them, then give KP.mcap")
         tracks = {name: tr for name, kps in sorted(rec.keypoints.items()) if (tr := track_of(kps)) is not None}
         return tracks, first_frame_sizes(paths[0], list(tracks)), rec.calibration or None
     tracks, sizes = {}, {}
@@ -61,15 +67,11 @@ def _tracks(inputs: list[str]):
 
 def main(args) -> int:
     from mocapd.calibration.formats import load_calibration
-    from mocapd.calibration.sync import (
-        MAX_AMBIGUITY_PERIODS,
-        NEAR_BEST,
-        estimate_offset,
-        pair_checks,
-    )
+    from mocapd.calibration.sync import MIN_FRAMES, estimate_offset, pair_checks
     from mocapd.daemon.errors import ConfigError
 
     tracks, sizes, calib = _tracks(args.inputs)
+    from_recording = Path(args.inputs[0]).suffix.lower() == ".mcap"
     if args.calib:
         calib = load_calibration(args.calib)
     if not calib:
@@ -84,7 +86,9 @@ def main(args) -> int:
     if ref not in tracks:
         raise ConfigError(f"--ref {ref!r}: no keypoints of that camera (have {names})")
     cams = {n: calib[n].for_image_size(tuple(sizes[n])) if sizes.get(n) else calib[n] for n in names}
-    print(f"offsets against {ref} (add to each camera's frame times: [[cameras]] time_offset_ms)")
+    # (a recording's stamps already carry its cameras' offsets: what is found is on top of them)
+    recorded = " on top of any time_offset_ms it was recorded with" if from_recording else ""
+    print(f"offsets against {ref} (add to each camera's frame times: [[cameras]] time_offset_ms{recorded})")
     # (span: how far apart the offsets scoring within NEAR_BEST of the best lie; 0: sharper than a frame)
     print(f"  {'camera':<12} {'offset ms':>10} {'span ms':>8} {'residual px':>12} {'frames':>7}")
     bad, lines, good = [], [], {}
@@ -99,7 +103,7 @@ def main(args) -> int:
             lines.append(f"# [[cameras]] name = {n!r}\ntime_offset_ms = {r.offset_ms:.1f}")
             good[n] = r.offset_ms
         else:
-            bad.append(n)
+            bad.append((n, r))
     checks = pair_checks(cams, tracks, good, max_offset_s=args.max_offset_s, min_conf=args.min_conf)
     if checks:
         # the offsets are relative: a pair not through the reference must agree with them
@@ -120,8 +124,14 @@ def main(args) -> int:
         for n, v in every.items():
             print(f"# [[cameras]] name = {n!r}\ntime_offset_ms = {v - top:.1f}")
     if bad:
-        print(f"\nno offset for {', '.join(bad)}: the offsets within {NEAR_BEST:.0%} of the best span more than "
-              f"{MAX_AMBIGUITY_PERIODS:g} frames (the person hardly moved, or the views share too few keypoints); record a longer take "
-              "with clear movement")
+        print()
+        for n, r in bad:  # (each with its own reason and what to do about it)
+            if r.frames < MIN_FRAMES or not np.isfinite(r.offset_ms):
+                todo = f"both {ref} and {n} must see the person"
+            elif r.at_edge:
+                todo = "a larger --max-offset-s searches further"
+            else:
+                todo = "record a longer take with clear movement"
+            print(f"no offset for {n}: {r.problem}; {todo}")
         return 1
     return 0

@@ -71,6 +71,47 @@ def test_a_person_standing_still_gives_no_offset():
     assert not r.reliable and r.ambiguity_ms > 2 * 1000 / FPS
 
 
+def test_an_offset_beyond_the_offsets_searched_is_not_taken_for_the_last_one():
+    """b's file starts 300 ms after a's. Searched within 0.2 s, the best score is the last
+    offset searched (the scores still fall beyond it): not an offset (it was taken as +200 ms,
+    span 0, exit 0), and the reason says the camera may be further off. Searched within 0.5 s,
+    +300 ms comes back."""
+    a, b = _rig()
+    t = np.arange(240) / FPS
+    ta, tb = _track(a, t, t * 1e9), _track(b, t, t * 1e9 - 300e6, seed=1)
+    near = estimate_offset(a, ta, b, tb, max_offset_s=0.2)
+    assert not near.reliable, near
+    assert "last one searched" in near.problem and "further off" in near.problem, near.problem
+    far = estimate_offset(a, ta, b, tb, max_offset_s=0.5)
+    assert far.reliable and far.problem is None and abs(far.offset_ms - 300.0) < 2.0, far
+
+
+def test_a_view_that_never_sees_the_person_is_not_said_to_be_still(tmp_path, capsys):
+    """Camera b saw nobody (a black video: every confidence 0): `calibrate sync` names it with
+    that reason (no frame with the person in both views), not the ambiguity of a person
+    standing still, and exits 1."""
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.cli import main as cli
+
+    a, b = _rig()
+    t = np.arange(120) / FPS
+    tracks = {"a": _track(a, t, t * 1e9), "b": _track(b, t, t * 1e9, seed=1)}
+    tracks["b"] = tracks["b"]._replace(conf=np.zeros_like(tracks["b"].conf))
+    r = estimate_offset(a, tracks["a"], b, tracks["b"], max_offset_s=1.0)
+    assert not r.reliable and r.frames == 0 and "0 frame(s)" in r.problem and "hardly moved" not in r.problem
+    save_calibration({"a": a, "b": b}, tmp_path / "calib.toml")
+    files = []
+    for n, tr in tracks.items():
+        files.append(tmp_path / f"{n}.npz")
+        np.savez(files[-1], camera=np.array(n), timestamps_ns=tr.t_ns, kp2d=tr.uv_px, conf=tr.conf,
+                 size_wh=np.array([1280, 720]))
+    capsys.readouterr()
+    assert cli(["calibrate", "sync", "--calib", str(tmp_path / "calib.toml"), *map(str, files)]) == 1
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith("no offset for b"))
+    assert "0 frame(s)" in line and "hardly moved" not in line, out
+
+
 def test_frame_times_that_do_not_increase_are_refused():
     a, b = _rig()
     t = np.arange(20) / FPS
@@ -209,7 +250,29 @@ def test_calibrate_sync_reads_a_recordings_keypoints_and_calibration(tmp_path, c
     rows = {ln.split()[0]: ln for ln in out.splitlines() if ln.startswith("  ") and ln.split()[0] in "bc"}
     assert abs(float(rows["b"].split()[1]) - 60.0) < 2.0, out
     assert "not determined" in rows["c"] and "no offset for c" in out
+    # a recording's stamps already carry the time_offset_ms its cameras were recorded with
+    assert "on top of any time_offset_ms it was recorded with" in out.splitlines()[0], out
     assert "name = 'b'\ntime_offset_ms = 60." in out and "name = 'c'" not in out
+
+
+def test_calibrate_sync_on_a_take_without_keypoints_says_how_to_get_them(tmp_path, capsys):
+    """A `mocapd record` take holds frames and the calibration, no 2D keypoints: `calibrate
+    sync` names the file and the replay that records them (it said "two cameras or more are
+    needed (got none with keypoints)")."""
+    from mocapd.daemon.cli import main as cli
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder
+
+    a, b = _rig()
+    with McapRecorder(tmp_path / "take.mcap") as rec:
+        rec.write_calibration({"a": a, "b": b}, 0)
+        for i in range(3):
+            for n in "ab":
+                rec.write_frame(Frame(n, np.zeros((72, 128, 3), np.uint8), 10**9 + i * 16_666_667, seq=i))
+    capsys.readouterr()
+    assert cli(["calibrate", "sync", str(tmp_path / "take.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert "take.mcap" in err and "no 2D keypoints" in err and "--out-recording" in err, err
 
 
 # ------------------------------------------------------------------ replay --sync
@@ -336,6 +399,9 @@ def test_replay_sync_refuses_what_it_cannot_synchronise(tmp_path):
         sync_pass(cfg, calib, ref="c", components=comp)
     with pytest.raises(ConfigError, match="--sync-frames 1"):
         sync_pass(cfg, calib, frames=1, components=comp)
+    # (an offset needs 10 frames in common: a pass over 9 sets ran and could never find one)
+    with pytest.raises(ConfigError, match="--sync-frames 9: at least 10"):
+        sync_pass(cfg, calib, frames=9, components=comp)
     one = replay_config([tmp_path / "a.avi"], outputs=False)
     with pytest.raises(ConfigError, match="--sync: two videos or more"):
         sync_pass(one, calib, components=comp)
