@@ -89,8 +89,9 @@ def main(args) -> int:
     # (a recording's stamps already carry its cameras' offsets: what is found is on top of them)
     recorded = " on top of any time_offset_ms it was recorded with" if from_recording else ""
     print(f"offsets against {ref} (add to each camera's frame times: [[cameras]] time_offset_ms{recorded})")
-    # (span: how far apart the offsets scoring within NEAR_BEST of the best lie; 0: sharper than a frame)
-    print(f"  {'camera':<12} {'offset ms':>10} {'span ms':>8} {'residual px':>12} {'frames':>7}")
+    # (±: the offset's standard error, how far it moves with a fifth of the frames left out;
+    # span: how far apart the offsets scoring within NEAR_BEST of the best lie, 0: sharper than a frame)
+    print(f"  {'camera':<12} {'offset ms':>10} {'± ms':>7} {'span ms':>8} {'residual px':>12} {'frames':>7}")
     bad, lines, good = [], [], {}
     for n in names:
         if n == ref:
@@ -98,7 +99,8 @@ def main(args) -> int:
         r = estimate_offset(cams[ref], tracks[ref], cams[n], tracks[n], max_offset_s=args.max_offset_s,
                             min_conf=args.min_conf)
         note = "" if r.reliable else "  not determined"
-        print(f"  {n:<12} {r.offset_ms:>10.1f} {r.ambiguity_ms:>8.1f} {r.residual_px:>12.1f} {r.frames:>7d}{note}")
+        print(f"  {n:<12} {r.offset_ms:>10.1f} {r.se_ms:>7.1f} {r.ambiguity_ms:>8.1f} {r.residual_px:>12.1f} "
+              f"{r.frames:>7d}{note}")
         if r.reliable:
             lines.append(f"# [[cameras]] name = {n!r}\ntime_offset_ms = {r.offset_ms:.1f}")
             good[n] = r.offset_ms

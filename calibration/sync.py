@@ -17,8 +17,10 @@ the Pose2Sim demo.) A person who
 stands still gives every offset the same score: ``ambiguity_ms`` is the span of the offsets
 scored within :data:`NEAR_BEST` of the best one, how sharply the offset is determined; an
 estimate is not to be trusted when it spans more than :data:`MAX_AMBIGUITY_PERIODS` frame
-periods, fewer than :data:`MIN_FRAMES` frames were scored, or the best score is the first or
-last offset searched (the true offset may lie beyond ``max_offset_s``); ``problem`` says which.
+periods, fewer than :data:`MIN_FRAMES` frames were scored, the best score is the first or
+last offset searched (the true offset may lie beyond ``max_offset_s``), or its error bar
+``se_ms`` (block jackknife over :data:`JACKKNIFE_BLOCKS` parts of the reference's frames) is
+more than :data:`MAX_AMBIGUITY_PERIODS` frame periods; ``problem`` says which.
 
 Sign: ``offset_ms`` is what to add to the other camera's frame times to put them on the
 reference camera's clock, which is ``[[cameras]] time_offset_ms`` (a camera whose recording
@@ -50,6 +52,10 @@ MIN_OVERLAP = 0.5
 MIN_KEYPOINTS = 6
 #: two frames of one camera farther apart than this are not interpolated between
 MAX_GAP_S = 0.1
+#: the offset's error bar: estimated again with each of this many contiguous blocks of the
+#: reference's frames left out (block jackknife); more than MAX_AMBIGUITY_PERIODS frame
+#: periods is not trusted
+JACKKNIFE_BLOCKS = 5
 
 
 class Track(NamedTuple):
@@ -81,6 +87,9 @@ class SyncResult(NamedTuple):
     period_ms: float  # the camera's frame period (the grid's step)
     #: the best score was the first or last offset searched (the scores may fall further on)
     at_edge: bool = False
+    #: the offset's standard error: how far it moves with a fifth of the frames left out
+    #: (block jackknife over JACKKNIFE_BLOCKS; inf where some such estimate found nothing)
+    se_ms: float = 0.0
 
     @property
     def reliable(self) -> bool:
@@ -97,6 +106,9 @@ class SyncResult(NamedTuple):
         if not self.ambiguity_ms <= MAX_AMBIGUITY_PERIODS * self.period_ms:
             return (f"the offsets within {NEAR_BEST:.0%} of the best span {self.ambiguity_ms:.1f} ms, more than "
                     f"{MAX_AMBIGUITY_PERIODS:g} frames (the person hardly moved, or the views share too few keypoints)")
+        if not self.se_ms <= MAX_AMBIGUITY_PERIODS * self.period_ms:
+            return (f"the offset moves by ±{self.se_ms:.1f} ms when a fifth of the frames is left out, more than "
+                    f"{MAX_AMBIGUITY_PERIODS:g} frames (too short a take, or too little movement in it)")
         return None
 
 
@@ -157,9 +169,9 @@ _MIRROR = _mirrored()
 _GROUP_KPS = [np.array([k for pair in g for k in pair]) for g in LR_GROUPS]
 
 
-def _score(E: np.ndarray, f_ref: float, f_cam: float, x_ref: np.ndarray, x_cam: np.ndarray):
-    """(mean of the per-frame median symmetric epipolar distance in pixels, frames scored).
-    A left/right group (legs, arms, face) the camera's detector labelled the other way round
+def _frame_scores(E: np.ndarray, f_ref: float, f_cam: float, x_ref: np.ndarray, x_cam: np.ndarray) -> np.ndarray:
+    """(M,) each reference frame's median symmetric epipolar distance in pixels (NaN: fewer than
+    MIN_KEYPOINTS keypoints seen in both). A left/right group (legs, arms, face) the camera's detector labelled the other way round
     in a frame is scored exchanged back: per frame and group, the labelling whose mean
     distance is lower (as the fusion undoes such swaps; the Pose2Sim demo's cam02 exchanges
     its legs and arms for 40 frames, which otherwise outweighs the timing in its scores)."""
@@ -172,10 +184,33 @@ def _score(E: np.ndarray, f_ref: float, f_cam: float, x_ref: np.ndarray, x_cam: 
             d[:, g] = np.where(better[:, None], flip[:, g], d[:, g])
     valid = np.isfinite(d)
     use = valid.sum(axis=1) >= MIN_KEYPOINTS
-    if not use.any():
-        return np.inf, 0
-    med = np.nanmedian(np.where(valid[use], d[use], np.nan), axis=1)
-    return float(np.mean(med)), int(use.sum())
+    out = np.full(len(d), np.nan)
+    if use.any():
+        out[use] = np.nanmedian(np.where(valid[use], d[use], np.nan), axis=1)
+    return out
+
+
+def _best(grid: np.ndarray, scores: np.ndarray, step: float, keep: np.ndarray | None = None):
+    """The offset (ns) whose mean per-frame score (``scores`` (G, M), over the reference frames
+    ``keep``) is lowest, refined between its neighbours by the parabola through the three:
+    (offset, its score, frames scored, index in grid, the costs (G,)), or None where no offset
+    has enough frames."""
+    sc = scores if keep is None else np.where(keep[None], scores, np.nan)
+    frames = np.isfinite(sc).sum(axis=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # (an offset with no frame: its mean NaN)
+        costs = np.where(frames >= max(MIN_FRAMES, MIN_OVERLAP * frames.max(initial=0)), np.nanmean(sc, axis=1), np.inf)
+    if not np.isfinite(costs).any():
+        return None
+    i = int(np.argmin(costs))
+    off, res = grid[i], float(costs[i])
+    if 0 < i < len(grid) - 1 and np.isfinite(costs[i - 1]) and np.isfinite(costs[i + 1]):
+        cm, c0, cp = costs[i - 1], costs[i], costs[i + 1]
+        curv = cm - 2 * c0 + cp
+        if curv > 0:
+            off += 0.5 * step * (cm - cp) / curv
+            res = float(c0 - (cm - cp) ** 2 / (8 * curv))
+    return off, res, int(frames[i]), i, costs
 
 
 def estimate_offset(ref: CameraModel, ref_track: Track, cam: CameraModel, track: Track, *,
@@ -192,8 +227,8 @@ def estimate_offset(ref: CameraModel, ref_track: Track, cam: CameraModel, track:
     f_r, f_c = float(np.mean(np.diag(ref.K)[:2])), float(np.mean(np.diag(cam.K)[:2]))
     gap = MAX_GAP_S * 1e9
 
-    def score(off_ns: float):
-        return _score(E, f_r, f_c, x_r, _interpolate(t_c, x_c, ok_c, t_r - off_ns, gap))
+    def scores(off_ns: float) -> np.ndarray:
+        return _frame_scores(E, f_r, f_c, x_r, _interpolate(t_c, x_c, ok_c, t_r - off_ns, gap))
 
     # candidates where the reference's frame times fall on the camera's own frames (its frame
     # period apart): an interpolated keypoint is the mean of two detections, less noisy than
@@ -203,25 +238,27 @@ def estimate_offset(ref: CameraModel, ref_track: Track, cam: CameraModel, track:
     base = float(t_r[0] - t_c[0])
     k = np.arange(np.floor((-max_offset_s * 1e9 - base) / step), np.ceil((max_offset_s * 1e9 - base) / step) + 1)
     grid = base + k * step
-    scored = [score(o) for o in grid]
-    costs = np.array([c for c, n in scored])
-    frames = np.array([n for c, n in scored])
-    costs = np.where(frames >= max(MIN_FRAMES, MIN_OVERLAP * frames.max(initial=0)), costs, np.inf)
-    if not np.isfinite(costs).any():
-        return SyncResult(float("nan"), float("nan"), int(frames.max(initial=0)), float("inf"), step / 1e6)
-    i = int(np.argmin(costs))
-    off, res, n = grid[i], float(costs[i]), int(frames[i])
-    if 0 < i < len(grid) - 1 and np.isfinite(costs[i - 1]) and np.isfinite(costs[i + 1]):
-        cm, c0, cp = costs[i - 1], costs[i], costs[i + 1]
-        curv = cm - 2 * c0 + cp
-        if curv > 0:
-            off += 0.5 * step * (cm - cp) / curv
-            res = float(c0 - (cm - cp) ** 2 / (8 * curv))
+    per_frame = np.stack([scores(o) for o in grid])  # (G, reference frames)
+    best = _best(grid, per_frame, step)
+    if best is None:
+        n_max = int(np.isfinite(per_frame).sum(axis=1).max(initial=0))
+        return SyncResult(float("nan"), float("nan"), n_max, float("inf"), step / 1e6)
+    off, res, n, i, costs = best
     near = grid[costs <= costs[i] * (1 + NEAR_BEST)]
+    # the error bar: the same estimate with each of JACKKNIFE_BLOCKS contiguous blocks of the
+    # reference's frames left out (the span of near-best scores said 0 ms for offsets that moved
+    # by 25 ms when a fifth of the demo's frames went, and by 60 ms on a fifth of the take)
+    blocks = np.array_split(np.arange(len(t_r)), JACKKNIFE_BLOCKS)
+    held = [_best(grid, per_frame, step, ~np.isin(np.arange(len(t_r)), b)) for b in blocks]
+    if any(h is None for h in held):
+        se = float("inf")
+    else:
+        th = np.array([h[0] for h in held])
+        se = float(np.sqrt((len(th) - 1) / len(th) * np.sum((th - th.mean()) ** 2)))
     # the best at the first or last offset searched is no minimum: the true offset may lie
     # beyond --max-offset-s (it was taken as that edge, with a span of 0)
     return SyncResult(off / 1e6, res, n, float(near.max() - near.min()) / 1e6, step / 1e6,
-                      at_edge=i in (0, len(grid) - 1))
+                      at_edge=i in (0, len(grid) - 1), se_ms=se / 1e6)
 
 
 class PairCheck(NamedTuple):

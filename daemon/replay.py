@@ -498,7 +498,7 @@ class SyncPass:
         for n, r in self.results.items():
             if r.reliable:
                 out.append((f"{n} time offset", f"{self.applied[n]:+.1f} ms against {self.ref} (found from the "
-                                                f"person: span {r.ambiguity_ms:.1f} ms, {r.residual_px:.1f} px "
+                                                f"person: ±{r.se_ms:.1f} ms, {r.residual_px:.1f} px "
                                                 f"epipolar, {r.frames} frames)"))
             else:
                 out.append((f"{n} time offset", f"not determined ({r.problem}): {self.applied[n]:+.1f} ms kept"))

@@ -58,9 +58,30 @@ def test_a_known_offset_is_found_through_the_calibration(offset_ms):
     r = estimate_offset(a, ta, b, b_track, max_offset_s=1.0)
     assert r.reliable and abs(r.offset_ms - offset_ms) < 2.0, r
     assert r.residual_px < 3.0 and r.frames > 150
+    assert 0 < r.se_ms < 1.0, r  # (its error bar: 1 px noise over 4 s)
     # the other way round: the opposite offset
     r2 = estimate_offset(b, b_track, a, a_track, max_offset_s=1.0)
     assert abs(r2.offset_ms + offset_ms) < 2.0, r2
+
+
+def test_the_offsets_error_bar_grows_with_the_detections_noise_and_the_takes_shortness():
+    """se_ms (block jackknife: the offset estimated again with each fifth of the frames left
+    out) follows the estimate's own error: over 10 noise draws each, 4 s at 1 px ±0.1 ms, 0.5 s
+    at 20 px ±7 ms, where the offsets themselves miss by about as much."""
+    a, b = _rig()
+    for n, noise, lo, hi in ((240, 1.0, 0.02, 0.5), (30, 20.0, 3.0, 15.0)):
+        se, err = [], []
+        for seed in range(10):
+            t = np.arange(n) / FPS
+            tb = t + 0.0031
+            r = estimate_offset(a, _track(a, t, t * 1e9, noise_px=noise, seed=seed), b,
+                                _track(b, tb, tb * 1e9 - 37e6, noise_px=noise, seed=100 + seed), max_offset_s=1.0)
+            se.append(r.se_ms)
+            err.append(abs(r.offset_ms - 37.0))
+        assert lo < np.median(se) < hi, (n, noise, se)
+        # (plus the ~1 ms the parabola between frames misses by on clean input, which no
+        # resampling of the frames shows)
+        assert np.median(err) < 3 * np.median(se) + 1.5, (n, noise, se, err)
 
 
 def test_a_person_standing_still_gives_no_offset():
@@ -218,6 +239,20 @@ def test_on_the_pose2sim_demo_cam03_is_found_three_frames_late(pose2sim_demo, tm
     moved = tracks["cam03"]._replace(t_ns=tracks["cam03"].t_ns - 100_000_000)
     r = estimate_offset(cams["cam01"], tracks["cam01"], cams["cam03"], moved, max_offset_s=0.5)
     assert r.reliable and abs(r.offset_ms - (off + 100.0)) < 5.0, (r, off)
+    # the error bar: the whole take's offset moves by less than two frames with a fifth of its
+    # frames left out (printed as ±); frames 20-40 alone are confidently wrong (span 0, 20
+    # frames: it was taken, ~80 ms from the whole take's) and their error bar refuses them
+    whole = estimate_offset(cams["cam01"], tracks["cam01"], cams["cam03"], tracks["cam03"], max_offset_s=0.5)
+    assert 0 < whole.se_ms < 2 * whole.period_ms and f"{whole.se_ms:.1f}" in line.split(), (whole, line)
+
+    def part(tr):
+        return Track(tr.t_ns[20:40], tr.uv_px[20:40], tr.conf[20:40])
+
+    short = estimate_offset(cams["cam01"], part(tracks["cam01"]), cams["cam03"], part(tracks["cam03"]),
+                            max_offset_s=0.5)
+    assert short.frames >= 10 and short.ambiguity_ms <= 2 * short.period_ms and not short.at_edge, short
+    assert abs(short.offset_ms - off) > 2 * short.period_ms, (short, off)  # (what was taken)
+    assert not short.reliable and "when a fifth of the frames is left out" in short.problem, short
 
 
 def test_calibrate_sync_reads_a_recordings_keypoints_and_calibration(tmp_path, capsys):
