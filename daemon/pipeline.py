@@ -470,6 +470,7 @@ class _CameraWorker:
         self.detector = None
         # why this camera's source gave up for good (a file that cannot be opened or decoded)
         self.error: str | None = None
+        self.read_fault: str | None = None  # why a file's read failed mid-run, ending it
         self._final_failure = False
         self.frame_size: tuple[int, int] | None = None  # (w, h) of the latest frame
         self.uncalibrated = 0  # frames of a calibrated camera whose size the calibration cannot fit
@@ -558,6 +559,7 @@ class _CameraWorker:
                         if getattr(self.src, "incomplete", False) is None:
                             self.src.incomplete = note
                         log.error("camera %s: %s; its file is not replayed again", self.name, note)
+                        self.read_fault = note
                         self.ended = True
                         break
                     if isinstance(e, DeviceError):
@@ -2065,6 +2067,13 @@ class Pipeline:
         """camera -> why its source gave up for good (a file source that cannot be opened
         or decoded; live devices are retried instead and never appear here)."""
         return {n: w.error for n, w in self.workers.items() if w.error is not None}
+
+    @property
+    def source_faults(self) -> dict[str, str]:
+        """camera -> why its file source ended on a fault: it did not open or decode
+        (:attr:`source_errors`), or a read failed mid-run (the file removed, cut off). A file
+        played to its end is not here."""
+        return {n: w.error or w.read_fault for n, w in self.workers.items() if w.error or w.read_fault}
 
     # -- shutdown ---------------------------------------------------------
     def wait_done(self, timeout: float | None = None) -> bool:

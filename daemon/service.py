@@ -252,6 +252,7 @@ class Service:
         self._endpoint_cfg: Config | None = None  # the config the endpoints were started with
         self.should_exit = False
         self.force_exit = False
+        self.sources_failed = False  # every source ended, some on a fault: run() returns 1
         self.reload_requested = False
         self.estop_requested = False
         self._building_fanout = None  # the fan-out a build has made, before the pipeline is ours
@@ -320,7 +321,7 @@ class Service:
                     self.main_loop()
             finally:  # whatever happened: sinks to safe state, recording closed
                 ok = self.shutdown()
-        return 0 if ok else 1
+        return 0 if ok and not self.sources_failed else 1
 
     @property
     def estop_latched(self) -> bool:
@@ -627,7 +628,13 @@ class Service:
                 if p.first_frame:
                     log.info("status: %s", self._status_line())
             if self.exit_when_done and p.wait_done(0):
-                log.info("every source ended: stopping")
+                faults = p.source_faults
+                if faults:  # a failure, not a take played to its end: exit status 1
+                    self.sources_failed = True
+                    log.error("every source ended, %d on a fault (%s): stopping, exit status 1", len(faults),
+                              "; ".join(f"{n}: {why}" for n, why in faults.items()))
+                else:
+                    log.info("every source ended: stopping")
                 self.should_exit = True
 
     def reload(self) -> bool:

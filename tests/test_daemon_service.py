@@ -1108,3 +1108,53 @@ def test_status_answers_starting_while_the_first_pipeline_is_built(tmp_path):
     assert seen["starting"].startswith("starting:"), seen["starting"]
     assert seen["cli"].returncode == 0 and "starting" in seen["cli"].stdout, seen["cli"].stderr
     assert "starting" not in seen["running"] and "tracking:" in seen["running"]
+
+
+def _file_cfg(tmp_path, paths, loop=()) -> Path:
+    cams = "".join(f'\n[[cameras]]\nname = "v{i}"\nkind = "video"\npath = "{p}"\nrealtime = false\n'
+                   f'loop = {str(p in loop).lower()}\n' for i, p in enumerate(paths))
+    cfg = tmp_path / "files.toml"
+    cfg.write_text('[daemon]\nshutdown_timeout_s = 2.0\n[metrics]\nenabled = false\n'
+                   '[preview]\nenabled = false\n' + cams)
+    return cfg
+
+
+@pytest.mark.parametrize("fault", ["undecodable", "vanishes"])
+def test_mocapd_run_whose_file_cameras_end_on_a_fault_exits_non_zero(tmp_path, caplog, monkeypatch, fault):
+    """`mocapd run` on file cameras stops once every source ended. One that ended on a fault (a
+    file that does not decode; a looping one removed mid-run, gone when it starts again) exited
+    0 like a take played to its end: systemd (`Restart=on-failure`) and scripts saw a success.
+    The status is 1 now, and the log names the camera and the fault; a file played to its end
+    still exits 0."""
+    import logging
+
+    from camera_fakes import noisy_video
+
+    from mocapd.drivers.cameras import open_camera
+    from mocapd.drivers.cameras.files import VideoFileCamera
+
+    good = noisy_video(tmp_path / "good.avi", 12)
+    if fault == "undecodable":
+        bad = tmp_path / "bad.mp4"
+        bad.write_text("hello\n")  # not empty: the config check passes, the open fails
+    else:
+        bad = noisy_video(tmp_path / "bad.avi", 12, seed=4)
+        orig = VideoFileCamera._rewind
+
+        def rewind(self):  # the operator removes the file while its first pass plays
+            Path(self.cfg.path).unlink(missing_ok=True)
+            orig(self)
+
+        monkeypatch.setattr(VideoFileCamera, "_rewind", rewind)
+
+    def run(paths, loop=()):
+        comp = make_components(FakeRig())
+        comp.open_camera = open_camera
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="mocapd"):
+            return Service(_file_cfg(tmp_path, paths, loop), comp, Notifier(env={})).run()
+
+    assert run([good]) == 0
+    assert run([good, bad], loop=(bad,)) == 1
+    line = next(r.getMessage() for r in caplog.records if "every source ended" in r.getMessage())
+    assert "v1" in line and ("cannot be decoded" in line or "no such file" in line), line
