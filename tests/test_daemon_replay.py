@@ -529,12 +529,16 @@ def test_replay_takes_the_configs_rig_calibration_when_none_is_given(tmp_path, m
         assert got["cam01"].size_wh == want["cam01"].size_wh
 
 
-def test_a_file_that_fails_mid_read_ends_its_camera_instead_of_replaying_again(tmp_path, monkeypatch):
+@pytest.mark.parametrize("fault", ["RuntimeError", "DeviceIOError"])
+def test_a_file_that_fails_mid_read_ends_its_camera_instead_of_replaying_again(tmp_path, monkeypatch, fault):
     """A read that raises on a file source (retry_open false) closed and reopened it, so it
     played again from frame 0 — for ever where the fault is in the file (audit: an MCAP with
     one undecodable frame, `mocapd replay` never ended). The camera ends there now, with
-    what it read replayed and the reason in the summary's "ended early" row."""
+    what it read replayed and the reason in the summary's "ended early" row. A device fault
+    (DeviceIOError) too: the camera base class reconnected on it by itself, which for a file
+    meant its first frame again."""
     from mocapd.daemon.config import CameraConfig
+    from mocapd.daemon.errors import DeviceIOError
     from mocapd.daemon.replay import summary_rows
     from mocapd.drivers.cameras import open_camera
     from mocapd.drivers.cameras.mcap_replay import McapCamera
@@ -555,7 +559,7 @@ def test_a_file_that_fails_mid_read_ends_its_camera_instead_of_replaying_again(t
             opens.append(1)
         img, pts, meta = orig(self)
         if meta["recorded_seq"] == 6:
-            raise RuntimeError("disk gone")
+            raise {"RuntimeError": RuntimeError, "DeviceIOError": DeviceIOError}[fault]("disk gone")
         return img, pts, meta
 
     monkeypatch.setattr(McapCamera, "_next_image", failing)

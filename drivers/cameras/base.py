@@ -261,6 +261,12 @@ class CameraSource(abc.ABC):
                     self.at_end = True
                     return None
                 except DeviceIOError as e:
+                    if not self.retry_open:
+                        # a file: opening it again would play it again from its first frame,
+                        # for ever where the fault is in the file; the pipeline ends the camera
+                        self.stats.failures += 1
+                        self.stats.last_error = str(e)
+                        raise
                     self._fail(str(e))
                     continue
                 now = time.monotonic()
