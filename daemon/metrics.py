@@ -239,6 +239,10 @@ class _StatsCollector:
         for cam, c in s.get("cameras", {}).items():
             up.add_metric([cam], 1.0 if c.get("up") else 0.0)
         yield up
+        es = GaugeMetricFamily("mocapd_estop_latched", "1 while the emergency stop is latched (every hardware sink "
+                               "in its safe state), with why", labels=["reason"])
+        es.add_metric([str(s.get("estop_reason") or "") if s.get("estop") else ""], 1.0 if s.get("estop") else 0.0)
+        yield es
         tr = s.get("tracking", {})
         yield GaugeMetricFamily("mocapd_tracking_ratio", "fraction of frames with a good pose", value=tr.get("ratio", 0.0))
         st = GaugeMetricFamily("mocapd_tracking_state", "1 for the current tracking state", labels=["state"])
@@ -351,6 +355,10 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     state = next((lb["state"] for lb, v in m.get("mocapd_tracking_state", []) if v == 1.0), "none")
     ratio = next((v for _, v in m.get("mocapd_tracking_ratio", [])), 0.0)
     lines.append(f"tracking: {state} ({ratio * 100:.0f}% of frames)")
+    for lb, v in m.get("mocapd_estop_latched", []):
+        if v:  # (the hardware sinks hold their safe state until `mocapd estop --clear`)
+            lines.append("E-STOP LATCHED" + (f" ({lb['reason']})" if lb.get("reason") else "")
+                         + ": the hardware sinks hold their safe state (mocapd estop --clear)")
     rec = {lb["camera"]: v for lb, v in m.get("mocapd_camera_reconnects_total", [])}
     up = {lb["camera"]: v for lb, v in m.get("mocapd_camera_up", [])}
     lost = {lb["camera"]: v for lb, v in m.get("mocapd_person_losses_total", [])}

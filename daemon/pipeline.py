@@ -2044,11 +2044,17 @@ class Pipeline:
         return dataclasses.replace(pose, pose_aa=aa, trans_m=trans, scale=scale, joints_m=joints, keypoints_m=kps)
 
     # -- control ----------------------------------------------------------
-    def estop(self, latched: bool = True) -> None:
-        """Emergency stop: every hardware sink goes to its safe state at once."""
+    def estop(self, latched: bool = True, reason: str = "estop") -> None:
+        """Emergency stop: every hardware sink goes to its safe state at once; ``reason`` (who
+        asked: "mocapd estop", "SIGUSR1", "preview page") is what the latch says."""
         self._estop_flag = True
-        log.warning("EMERGENCY STOP (latched=%s)", latched)
-        if self._fanout is not None:
+        log.warning("EMERGENCY STOP (latched=%s, %s)", latched, reason)
+        if self._fanout is None:
+            return
+        latch = getattr(self._fanout, "latch", None)
+        if latched and latch is not None and hasattr(latch, "trip"):
+            latch.trip(reason)  # (the sinks' one shared latch, as Fanout.estop trips it)
+        else:
             self._fanout.estop(latched=latched)
 
     def clear_estop(self) -> bool:
@@ -2065,6 +2071,11 @@ class Pipeline:
     def estopped(self) -> bool:
         v = getattr(self._fanout, "estopped", None)
         return bool(v) if isinstance(v, bool) else self._estop_flag
+
+    @property
+    def estop_latch(self):
+        """The sinks' shared e-stop latch (None: a fan-out without one, before start)."""
+        return getattr(self._fanout, "latch", None)
 
     @property
     def estop_reason(self) -> str:
@@ -2173,6 +2184,7 @@ class Pipeline:
             "results": self.results,
             "sinks": sinks,
             "estop": self.estopped,
+            "estop_reason": self.estop_reason if self.estopped else "",
             "multiview": self.multiview,
             # "compiled" | "numpy" (kernels still compiling in the background) | None
             "fit_path": getattr(self.fitter, "path", None),

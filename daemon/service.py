@@ -220,6 +220,13 @@ class _PipelineProxy:
     def clear_estop(self) -> None:
         self.svc.clear_estop()
 
+    @property
+    def latch(self):
+        """The current pipeline's e-stop latch, for the reply's reason and trip count (they were
+        "" and 0 whatever had latched it); None before the pipeline is built."""
+        p = self.svc.pipeline
+        return getattr(p, "estop_latch", None) if p is not None else None
+
     def stats(self) -> dict:
         p = self.svc.pipeline
         return p.stats() if p is not None else {}
@@ -259,6 +266,7 @@ class Service:
         self._gc_frozen = False  # gc.freeze() at start-up (startup, _unfreeze)
         self._estop_carry = False  # latched by this service (SIGUSR1, socket, page) or over a reload
         self._estop_carry_reason = ""
+        self._estop_request_reason = "estop"  # who asked for the e-stop not yet applied
         self._estop_shown = False  # what the preview page and STATUS= were last told
         self.ready_sent = False
         self.reloads = 0
@@ -293,14 +301,17 @@ class Service:
         if sig == signal.SIGHUP:
             self.reload_requested = True
         elif sig == signal.SIGUSR1:
+            self._estop_request_reason = "SIGUSR1"
             self.estop_requested = True
         else:
             if sig == signal.SIGINT and self.should_exit:
                 self.force_exit = True
             self.should_exit = True
 
-    def request_estop(self) -> None:
-        """Thread-safe e-stop request (the preview page's button)."""
+    def request_estop(self, reason: str = "estop") -> None:
+        """Thread-safe e-stop request (the control socket's `mocapd estop`, the preview page's
+        button); ``reason`` is what the latch then says (`mocapd status`, STATUS=, the sinks')."""
+        self._estop_request_reason = reason
         self.estop_requested = True
         self._wake()
 
@@ -366,7 +377,7 @@ class Service:
             f = make_fanout(sinks)
             self._building_fanout = f  # (a clear before the pipeline is assigned reaches it)
             if self._estop_carry or self.estop_requested:  # a request not yet applied counts too
-                reason = self._estop_carry_reason or "estop"
+                reason = self._estop_carry_reason or (self._estop_request_reason if self.estop_requested else "estop")
                 latch = getattr(f, "latch", None)
                 if latch is not None and hasattr(latch, "trip"):
                     latch.trip(reason)
@@ -399,7 +410,7 @@ class Service:
             log.warning("e-stop still latched (%s): the new sinks start in their safe-off",
                         self._estop_carry_reason or "estop")
             if not p.estopped:  # a fan-out without a latch of its own (tests' fakes): flag the pipeline
-                p.estop(latched=True)
+                p.estop(latched=True, reason=self._estop_carry_reason or "estop")
         return p
 
     def startup(self) -> None:
@@ -500,7 +511,8 @@ class Service:
 
         px = _PipelineProxy(self)
         try:
-            self.control = start_control(px, on_estop=self.request_estop, on_clear=self.clear_estop,
+            self.control = start_control(px, on_estop=lambda: self.request_estop("mocapd estop"),
+                                         on_clear=self.clear_estop,
                                          status_extra=lambda: {"status": self._status_line()})
         except ControlRefused:
             raise
@@ -538,7 +550,7 @@ class Service:
             log.info("preview not available: %s", e)
             return
         try:
-            preview = PreviewServer.from_config(cfg.preview, on_estop=self.request_estop).start()
+            preview = PreviewServer.from_config(cfg.preview, on_estop=lambda: self.request_estop("preview page")).start()
         except OSError as e:  # the port taken (or the host no address here): tried again later
             self._endpoint_failed("preview", cfg.preview.host, cfg.preview.port, e, cfg.source)
             return
@@ -587,7 +599,7 @@ class Service:
             if self.estop_requested:
                 self.estop_requested = False
                 self._estop_carry = True
-                self.pipeline.estop(latched=True)
+                self.pipeline.estop(latched=True, reason=self._estop_request_reason)
             if self.reload_requested:
                 self.reload_requested = False
                 if wd and self.pipeline is not None and self.pipeline.frames_flowing(wd):

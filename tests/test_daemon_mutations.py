@@ -1042,3 +1042,19 @@ def test_a_cameras_stats_count_its_person_detectors_runs_and_losses():
     assert (w.stats()["person_detections"], w.stats()["person_losses"]) == (5, 2)
     w.detector = object()
     assert (w.stats()["person_detections"], w.stats()["person_losses"]) == (0, 0)
+
+
+def test_mocapd_status_says_when_the_emergency_stop_is_latched_and_why():
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    def table(stats):
+        return format_status(parse_exposition(generate_latest(PipelineMetrics(lambda: stats).registry).decode()))
+
+    out = table({"estop": True, "estop_reason": "estop input /run/estop"})
+    assert "E-STOP LATCHED (estop input /run/estop): the hardware sinks hold their safe state" in out
+    s = _samples(PipelineMetrics(lambda: {"estop": True, "estop_reason": "estop"}).registry)
+    assert s[("mocapd_estop_latched", (("reason", "estop"),))] == 1.0
+    assert "E-STOP" not in table({"estop": False, "estop_reason": ""})
+    assert "E-STOP" not in table({})

@@ -471,6 +471,38 @@ def test_control_socket_estop_and_clear_reach_the_pipeline(tmp_path):
     assert not (tmp_path / "run" / "control.sock").exists()
 
 
+def test_the_latch_says_who_stopped_it_mocapd_estop_or_sigusr1(tmp_path):
+    """The e-stop's reason (`mocapd status`, STATUS=, the control reply, the sinks' stats) names
+    who latched it: it said "estop" for `mocapd estop`, SIGUSR1 and the preview page's button
+    alike, and the control socket's reply said "" and 0 trips (it read no latch)."""
+    from mocapd.daemon.control import send_command
+    from mocapd.daemon.sinks import SinkFanout
+
+    comp = dataclasses.replace(make_components(FakeRig(fps=100)), make_fanout=SinkFanout)
+    svc = Service(write_cfg(tmp_path / "m.toml"), comp, Notifier(env={}))
+    seen = {}
+
+    def script():
+        assert svc.started.wait(5)
+        sock = tmp_path / "run" / "control.sock"
+        assert wait_until(sock.exists, 3)
+        r = send_command("estop", sock)
+        seen["socket"], seen["trips"] = r["reason"], r["trips"]
+        seen["stats"] = svc.pipeline.stats()["estop_reason"]
+        send_command("clear", sock)
+        kill(signal.SIGUSR1)
+        assert wait_until(lambda: svc.pipeline.estopped, 3)
+        seen["signal"] = svc.pipeline.estop_reason
+        seen["status"] = svc._status_line()
+        kill(signal.SIGTERM)
+
+    t = in_thread(script)
+    assert svc.run() == 0
+    t.join(5)
+    assert seen["socket"] == seen["stats"] == "mocapd estop" and seen["trips"] == 1, seen
+    assert seen["signal"] == "SIGUSR1" and "E-STOP LATCHED (SIGUSR1)" in seen["status"], seen
+
+
 def test_a_second_daemon_on_the_same_control_socket_refuses_to_start(tmp_path):
     """Two daemons in one folder both drove the actuators and ``mocapd estop`` reached only the
     first: the second now refuses (exit 2, naming the socket and the first's pid) before it
