@@ -4,6 +4,7 @@ plus the background refinement worker's state when its queue folder has one."""
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 
 def add_arguments(p) -> None:
@@ -12,23 +13,53 @@ def add_arguments(p) -> None:
     p.add_argument("--url", default=None, help="metrics URL (default http://127.0.0.1:9478/metrics)")
 
 
+def _written_endpoint(path, default: tuple[str, int]) -> tuple[str, int]:
+    """``[metrics] host`` and ``port`` as the file writes them, where it can be read as TOML
+    and they are a string and a port; else ``default``'s."""
+    import tomllib
+
+    try:
+        with open(path, "rb") as f:
+            m = tomllib.load(f).get("metrics", {})
+    except (OSError, tomllib.TOMLDecodeError):
+        return default
+    if not isinstance(m, dict):
+        return default
+    host = m.get("host") if isinstance(m.get("host"), str) and m.get("host") else default[0]
+    port = m.get("port")
+    ok = isinstance(port, int) and not isinstance(port, bool) and 0 < port < 65536
+    return host, port if ok else default[1]
+
+
 def main(args) -> int:
     from mocapd.daemon.config import load_config
-    from mocapd.daemon.errors import MocapError
+    from mocapd.daemon.errors import ConfigError, MocapError, format_problem
     from mocapd.daemon.metrics import format_status, scrape
 
-    cfg = load_config(args.config) if args.config else None
+    cfg, endpoint = None, ("127.0.0.1", 9478)
+    if args.config:
+        try:
+            cfg = load_config(args.config)
+            endpoint = (cfg.metrics.host, cfg.metrics.port)
+        except ConfigError as e:
+            # a config edited since the daemon started (whose reload it refused: it runs the old
+            # one) still names where its metrics are; the rest of the file is not needed here
+            if not Path(args.config).is_file():
+                raise
+            endpoint = _written_endpoint(args.config, endpoint)
+            first = format_problem(*e.problems[0]) if e.problems else (str(e).splitlines() or [""])[0]
+            print(f"mocapd status: {args.config} is not valid ({first}); reading the daemon at its [metrics] "
+                  f"{endpoint[0]}:{endpoint[1]} as written", file=sys.stderr)
     url = args.url
     if url is None:
-        host, port = (cfg.metrics.host, cfg.metrics.port) if cfg else ("127.0.0.1", 9478)
-        url = f"http://{host}:{port}/metrics"
+        url = f"http://{endpoint[0]}:{endpoint[1]}/metrics"
     rc = 0
     try:
         print(format_status(scrape(url)))
     except MocapError as e:
         # without -c and --url only the default port was tried: a daemon whose config sets
         # another [metrics] port is reached with that config
-        hint = ("" if cfg is not None or args.url is not None else
+        hint = ("" if args.config or args.url is not None else
                 " (the default metrics port; a daemon with another config: mocapd status -c CONFIG, "
                 "or --url URL)")  # fmt: skip
         print(f"mocapd status: {e}{hint}", file=sys.stderr)

@@ -253,6 +253,27 @@ def test_status_reads_the_metrics_endpoint_from_the_config(tmp_path, capsys):
         srv.close()
 
 
+def test_status_reads_the_daemon_of_a_config_edited_into_an_invalid_one(tmp_path, capsys):
+    """The operator edits the config, the daemon refuses the reload and runs the old one: the
+    file still says where its metrics are, and `mocapd status -c` shows the daemon (with a word
+    of what is wrong in the file) instead of failing on the config error alone."""
+    from mocapd.daemon.metrics import MetricsServer, PipelineMetrics
+
+    m = PipelineMetrics(lambda: {"cameras": {"cam0": {"up": True, "reconnects": 1}}})
+    srv = MetricsServer(m.registry, "127.0.0.1", 0)
+    try:
+        cfg = _write(tmp_path, f'[metrics]\nport = {srv.port}\n[filter]\nmin_cutoff_hz = -1\n')
+        assert cli_main(["status", "--config", str(cfg)]) == 0
+        out = capsys.readouterr()
+        assert "camera cam0: up, reconnects 1" in out.out
+        assert "is not valid" in out.err and "filter.min_cutoff_hz" in out.err and f":{srv.port} as written" in out.err
+    finally:
+        srv.close()
+    # (a file that is not there is still an error of its own)
+    assert cli_main(["status", "--config", str(tmp_path / "nope.toml")]) == 2
+    assert "nope.toml" in capsys.readouterr().err
+
+
 def test_status_exits_2_when_no_daemon_answers(capsys):
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
