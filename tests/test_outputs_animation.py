@@ -566,6 +566,19 @@ def test_bvh_roundtrip_joint_positions(tmp_path):
             np.testing.assert_allclose(got[name], p.joints_m[j], atol=2e-5)
 
 
+def test_an_empty_bvh_take_leaves_no_file_and_says_so(tmp_path, caplog):
+    """A take without a pose writes no file, and the close says "nothing written" (it said
+    "BVH <path>: 0 frames", as if there were a file of no frames)."""
+    import logging
+
+    (s,) = build_sinks([OutputConfig(kind="bvh", path="none.bvh")], config_dir=tmp_path)
+    with caplog.at_level(logging.INFO):
+        s.start()
+        s.stop(2.0)
+    assert not list(tmp_path.glob("none*.bvh"))
+    assert "no frame, nothing written" in caplog.text and "0 frames" not in caplog.text
+
+
 def test_bvh_header_is_valid_after_each_flush(tmp_path):
     from mocapd.drivers.outputs.bvh import BvhWriter
 

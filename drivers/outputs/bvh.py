@@ -255,7 +255,10 @@ class BvhSink(EventSink):
     def _close(self) -> None:
         if self.writer is not None:
             self.writer.close()
-            log.info("BVH %s: %d frames", self.path, self.writer.frames)
+            if self.writer.frames:
+                log.info("BVH %s: %d frames", self.path, self.writer.frames)
+            else:  # (an empty take leaves no file, as the AMASS sink says too)
+                log.info("BVH take on %s: no frame, nothing written", self.path)
 
     def stats(self) -> dict:
         w = self.writer
