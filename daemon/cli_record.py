@@ -129,8 +129,10 @@ def record(cfg, out: Path, *, cameras: list[str] | None = None, duration_s: floa
             elapsed = time.monotonic() - t0
             if errors:
                 raise errors[0]
+        # frames a file played in real time skipped, being past their time on this machine
+        late = {s.name: int(getattr(s, "late_skipped", 0) or 0) for s in sources}
         return {"path": str(out), "frames": counts, "seconds": elapsed, "bytes": out.stat().st_size,
-                "stats": {s.name: s.stats.as_dict() for s in sources}}
+                "stats": {s.name: s.stats.as_dict() for s in sources}, "late": late}
     finally:
         for s in sources:
             s.close()
@@ -186,4 +188,8 @@ def main(args) -> int:
                    calibration=not args.no_calibration, stop=st.event)
     frames = ", ".join(f"{k} {v}" for k, v in s["frames"].items())
     print(f"{s['path']}: {s['seconds']:.1f} s, frames: {frames}, {s['bytes'] / 1e6:.1f} MB", file=sys.stdout)
+    late = {k: v for k, v in s.get("late", {}).items() if v}
+    if late:  # (a realtime file drops what it is late for, as a camera would: not a fault, but not every frame)
+        print("skipped, being late (files played in real time): " + ", ".join(f"{k} {v}" for k, v in late.items())
+              + "; realtime = false records every frame", file=sys.stdout)
     return 0

@@ -200,3 +200,31 @@ def test_a_recording_dir_it_cannot_write_is_named_by_its_config_line(tmp_path, c
     err = capsys.readouterr().err
     line = cfg.read_text().splitlines().index(f'dir = "{d}"') + 1
     assert f"{cfg}:{line}: recording.dir: cannot make or write folder" in err and "without -o" in err
+
+
+def test_a_file_played_in_real_time_says_how_many_frames_it_skipped_being_late(tmp_path, capsys):
+    """A file camera in real time skips the frames this machine cannot read in time, as a camera
+    drops them: the summary said only the frames recorded (a 100-frame clip came out as 9-17 per
+    camera on 2 cores, without a word); it now says how many were skipped and how to keep every
+    one. (A 1000 fps file: no machine decodes and records a frame in 1 ms.)"""
+    import cv2
+
+    video = tmp_path / "fast.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 1000, (320, 240))
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        w.write(rng.integers(0, 255, (240, 320, 3)).astype(np.uint8))
+    w.release()
+    cfg = tmp_path / "rec.toml"
+    for realtime in ("true", "false"):
+        cfg.write_text(f'[[cameras]]\nname = "v"\nkind = "video"\npath = "fast.avi"\nrealtime = {realtime}\n')
+        out = tmp_path / f"take-{realtime}.mcap"
+        assert cli_main(["record", "-c", str(cfg), "-o", str(out)]) == 0
+        text = capsys.readouterr().out
+        n = len(read_recording(out).frames["v"])
+        if realtime == "true":
+            skipped = int(text.split("skipped, being late (files played in real time): v ")[1].split(";")[0])
+            assert skipped > 0 and n + skipped == 200, text
+            assert "realtime = false records every frame" in text
+        else:
+            assert n == 200 and "skipped" not in text, text
