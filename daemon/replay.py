@@ -554,6 +554,8 @@ def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAME
             from mocapd.calibration.sync import SyncResult
 
             found[n] = SyncResult(float("nan"), float("nan"), 0, float("inf"), float("nan"))
+            log.warning("--sync: no time offset for %s: the first %d frame sets saw no person in %s's view: it "
+                        "keeps %+.1f ms", n, run.frames, n if n not in tracks else ref, lent[n])
             continue
         r = estimate_offset(cams[ref], tracks[ref], cams[n], tracks[n])
         found[n] = r

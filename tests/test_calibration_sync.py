@@ -423,6 +423,33 @@ def test_replay_sync_adds_to_the_offset_the_config_lends_and_keeps_it_when_nothi
     assert "not determined" in dict(found.rows())["b time offset"]
 
 
+def test_replay_sync_says_in_the_log_when_a_view_never_saw_the_person(tmp_path, caplog):
+    """A video whose view never has the person keeps its offset; the summary row said why, the
+    log (where the other undetermined offsets are named) said nothing."""
+    import logging
+
+    from mocapd.daemon.replay import sync_pass
+
+    cfg, comp, calib = _sync_setup(tmp_path, {"a": 0.0, "b": 0.050})
+    seen = comp.make_detector
+
+    class Blind:
+        def __call__(self, cfg=None, with_mask=False):
+            return self
+
+        def process(self, frame):
+            return None if frame.camera == "b" else seen.process(frame)
+
+        def reset(self):
+            pass
+
+    comp.make_detector = Blind()
+    with caplog.at_level(logging.WARNING, logger="mocapd.replay"):
+        synced, found = sync_pass(cfg, calib, frames=20, components=comp)
+    assert not found.results["b"].reliable and synced.cameras[1].time_offset_ms == 0.0
+    assert "no time offset for b: the first 20 frame sets saw no person in b's view" in caplog.text
+
+
 def test_replay_sync_refuses_what_it_cannot_synchronise(tmp_path):
     from mocapd.daemon.errors import ConfigError
     from mocapd.daemon.replay import replay_config, sync_pass
