@@ -123,8 +123,8 @@ def main(args) -> int:
         # a live camera (v4l2, OAK) takes 0 or less: the same offsets, the latest-stamped at 0
         every = {ref: 0.0, **good}
         print(f"\n# for live cameras (0 or less), the same offsets from {max(every, key=every.get)}:")
-        for n, v in every.items():
-            print(f"# [[cameras]] name = {n!r}\ntime_offset_ms = {v - top:.1f}")
+        for n in [m for m in names if m in every]:  # (the inputs' order; no "-0.0" for the latest)
+            print(f"# [[cameras]] name = {n!r}\ntime_offset_ms = {round(every[n] - top, 1) + 0.0:.1f}")
     if bad:
         print()
         for n, r in bad:  # (each with its own reason and what to do about it)
