@@ -336,12 +336,13 @@ def main(args) -> int:
     synced = None
     sync = getattr(args, "sync", None)
     if multiview and sync is not False:
-        from mocapd.calibration.sync import MIN_FRAMES
         from mocapd.daemon.replay import SYNC_FRAMES, sync_pass
 
         print(f"finding the views' time offsets from the person ({len(used)} views) ...", flush=True)
-        # (over the sets replayed, but never fewer than an offset needs)
-        cfg, synced = sync_pass(cfg, calib, frames=max(args.max_frames, MIN_FRAMES) if args.max_frames else SYNC_FRAMES)
+        # (over the footage, up to SYNC_FRAMES sets, whatever --max-frames replays: the offsets are
+        # the footage's, and a shorter pass times confidently wrong: over 20 sets cam02 came out
+        # -48.5 ± 30.6 ms against +11.8 from the whole 100-frame clip)
+        cfg, synced = sync_pass(cfg, calib, frames=SYNC_FRAMES)
         print(f"  timed over the first {synced.frames} frame sets", flush=True)
     elif sync:
         print("mocapd demo: --sync needs several views (--multiview or --views)", file=sys.stderr)

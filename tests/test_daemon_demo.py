@@ -201,13 +201,14 @@ def test_demo_draws_a_downscaled_video_through_the_calibration_at_its_size(tmp_p
         assert (want & _dilated(drawn)).sum() > 0.98 * want.sum()
 
 
-@pytest.mark.parametrize("max_frames, timed", [(None, 12), (5, 10)])
+@pytest.mark.parametrize("max_frames, timed", [(None, 12), (5, 12)])
 def test_demo_with_several_views_says_over_how_many_sets_it_timed_them(tmp_path, monkeypatch, capsys,
                                                                       max_frames, timed):
     """`mocapd demo --multiview` on two 12-frame views (pipeline fakes behind the real video
-    source): the sync pass says the frame sets it looked at, 12 (it said "the first 600"), and
-    with --max-frames 5 it looks at the 10 an offset needs (5 could never determine one) while
-    the replay still stops after 5."""
+    source): the sync pass says the frame sets it looked at, 12 (it said "the first 600"), the
+    whole footage also with --max-frames 5 (the offsets are the footage's: a pass over only the
+    sets replayed timed 20 of the demo's confidently wrong, and 5 could never determine one)
+    while the replay still stops after 5."""
     from mocapd.calibration import formats
     from mocapd.calibration.camera import CameraModel
     from mocapd.daemon import replay
