@@ -236,9 +236,15 @@ class _StatsCollector:
                 fam.add_metric(list(key), base.get(key, 0) + now[name].get(key, 0))
             yield fam
         up = GaugeMetricFamily("mocapd_camera_up", "1 while the camera delivers frames", labels=["camera"])
+        lag = GaugeMetricFamily("mocapd_camera_arrival_lag_seconds", "how long after their stamps a camera's frames "
+                                "reach the frame grouping (median; the sets wait for the slowest camera's)",
+                                labels=["camera"])
         for cam, c in s.get("cameras", {}).items():
             up.add_metric([cam], 1.0 if c.get("up") else 0.0)
+            if isinstance(c.get("arrival_lag_ms"), float):
+                lag.add_metric([cam], c["arrival_lag_ms"] / 1e3)
         yield up
+        yield lag
         es = GaugeMetricFamily("mocapd_estop_latched", "1 while the emergency stop is latched (every hardware sink "
                                "in its safe state), with why", labels=["reason"])
         es.add_metric([str(s.get("estop_reason") or "") if s.get("estop") else ""], 1.0 if s.get("estop") else 0.0)
@@ -363,8 +369,11 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     up = {lb["camera"]: v for lb, v in m.get("mocapd_camera_up", [])}
     lost = {lb["camera"]: v for lb, v in m.get("mocapd_person_losses_total", [])}
     det = {lb["camera"]: v for lb, v in m.get("mocapd_person_detections_total", [])}
+    lags = {lb["camera"]: v for lb, v in m.get("mocapd_camera_arrival_lag_seconds", [])}
     for cam in sorted(up):
         line = f"camera {cam}: {'up' if up[cam] else 'DOWN'}, reconnects {int(rec.get(cam, 0))}"
+        if cam in lags:  # (live rigs of several cameras: the sets wait for the slowest camera's)
+            line += f", frames {lags[cam] * 1e3:.0f} ms after their stamps"
         if det.get(cam) or lost.get(cam):  # (a model without a person detector runs none)
             line += f", person lost {int(lost.get(cam, 0))}, detector runs {int(det.get(cam, 0))}"
         lines.append(line)

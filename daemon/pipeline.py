@@ -2176,7 +2176,7 @@ class Pipeline:
             except Exception:
                 pass
         return {
-            "cameras": {n: w.stats() for n, w in self.workers.items()},
+            "cameras": self._camera_stats(),
             "drops": drops,
             "tracking": {"state": self.tracking.state, "ratio": self.tracking.ratio,
                          "losses": self.tracking.losses, "reacquisitions": self.tracking.reacquisitions},
@@ -2203,6 +2203,17 @@ class Pipeline:
             # frame sets fused, by number of views in them (of len(cameras))
             "set_views": dict(sorted(self._set_views.items())),
         }
+
+    def _camera_stats(self) -> dict:
+        """Each camera's stats, with its arrival lag as the frame grouping waits for it (live
+        rigs of several cameras: how long after its stamps its frames come; the sets wait for the
+        slowest camera's)."""
+        out = {n: w.stats() for n, w in self.workers.items()}
+        lag = getattr(getattr(self, "_grouper", None), "lag_ms", None) if not self.data_time else None
+        for n, v in (lag() if callable(lag) else {}).items():
+            if n in out and isinstance(v, float):
+                out[n]["arrival_lag_ms"] = v
+        return out
 
     def fps(self, stage: str = "publish") -> float:
         return self.metrics.rates[stage].rate()

@@ -404,3 +404,19 @@ def test_the_live_pipeline_triangulates_a_camera_whose_frames_arrive_70_ms_after
     views = st["set_views"]
     assert views.get(2, 0) >= 3 * views.get(1, 0) and views.get(2, 0) >= 20, (views, st["drops"])
     assert st["drops"]["group_late:cam1"] <= 3, st["drops"]
+    # each camera's arrival lag is in its stats (and `mocapd status`'s camera line)
+    lag = {n: c["arrival_lag_ms"] for n, c in st["cameras"].items()}
+    assert 60 < lag["cam1"] < 100 and lag["cam0"] < 30 and lag["cam1"] - lag["cam0"] > 55, lag
+
+
+def test_mocapd_status_says_how_long_after_their_stamps_each_cameras_frames_come():
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    m = PipelineMetrics(lambda: {"cameras": {"cam0": {"up": True, "arrival_lag_ms": 4.2},
+                                             "cam1": {"up": True, "arrival_lag_ms": 71.6}, "cam2": {"up": True}}})
+    lines = format_status(parse_exposition(generate_latest(m.registry).decode())).splitlines()
+    assert "camera cam1: up, reconnects 0, frames 72 ms after their stamps" in lines
+    assert "camera cam0: up, reconnects 0, frames 4 ms after their stamps" in lines
+    assert "camera cam2: up, reconnects 0" in lines  # (no lag known: a replay, one camera)

@@ -213,6 +213,12 @@ class FrameGrouper:
                 out.append(fs)
         return out
 
+    def lag_ms(self) -> dict[str, float]:
+        """Each camera's arrival lag as the sets wait for it (ms, the median of its last
+        LAG_FRAMES, 0 to MAX_LAG_MS), for the cameras that delivered a frame."""
+        with self._lock:
+            return {n: v / 1e6 for n, v in self._lag.items()}
+
     def forget(self, camera: str) -> None:
         """``camera``'s clock jumped (the pipeline followed it back, or past a bad stamp): drop
         its queued frames, which are on the old clock, and every camera's decisions, which were
