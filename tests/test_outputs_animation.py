@@ -1005,3 +1005,71 @@ def test_the_grid_rate_from_nanosecond_stamps_is_the_rate_they_stand_for(fps, wa
     assert 1.0 / grid_spacing(t) == pytest.approx(want, rel=1e-12)
     assert snap_rate(60.0 * (1 + 5e-5)) == 60.0 * (1 + 5e-5)
     assert snap_rate(1e9 / 16_666_667) == 60.0 and snap_rate(1e9 / 16_666_666) == 60.0
+
+
+_FULL_BVH_CHILD = r"""
+import json, resource, signal, sys, time
+import numpy as np
+from outputs_common import make_pose, random_pose_aa
+from mocapd.daemon.config import OutputConfig
+from mocapd.daemon.sinks import build_sinks
+
+def wait_for(cond, timeout=10.0):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not cond():
+        time.sleep(0.01)
+    return cond()
+
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a write past the limit fails (EFBIG) instead
+out = sys.argv[1]
+rng = np.random.default_rng(9)
+poses = [make_pose(random_pose_aa(rng), t_ns=k * 33_333_333) for k in range(150)]
+(s,) = build_sinks([OutputConfig(kind="bvh", path="take.bvh", fps=30.0)], config_dir=out)
+s.start()
+for p in poses[:50]:
+    s.submit(p)
+assert wait_for(lambda: s.stats()["processed"] == 50 and s.stats()["frames"] >= 49)
+time.sleep(0.5)  # the idle flush: what came is on disk
+size = (__import__("pathlib").Path(out) / "take.bvh").stat().st_size
+hard = resource.getrlimit(resource.RLIMIT_FSIZE)[1]
+resource.setrlimit(resource.RLIMIT_FSIZE, (size + 2000, hard))  # room for ~2.5 frames: then full
+for p in poses[50:100]:
+    s.submit(p)
+assert wait_for(lambda: s.stats()["queue"] == 0)
+time.sleep(0.5)  # idle flushes, refused
+during = s.stats()
+resource.setrlimit(resource.RLIMIT_FSIZE, (hard, hard))  # room again
+for p in poses[100:]:
+    s.submit(p)
+s.stop(2.0)
+print(json.dumps({"during": {k: during[k] for k in ("errors", "connected")}, "end": s.stats()}))
+"""
+
+
+def test_a_full_disk_keeps_the_bvh_take_in_one_whole_file(tmp_path):
+    """Writes to the take refused for a while (the disk full: here the file size limit, so a
+    part of a write lands first): the file stays one take, whole frames only, the frames wait
+    in memory and are written once the disk takes them again; the refusal and the recovery are
+    logged once each. (Each refusal closed the file and opened the next take: take-2.bvh,
+    take-2-2.bvh, ... every ~30 poses, left empty, and the frames in between were lost.)"""
+    import os
+    import subprocess
+
+    tests = Path(__file__).resolve().parent
+    env = {**os.environ, "PYTHONPATH": str(tests.parent.parent) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    r = subprocess.run([sys.executable, "-c", _FULL_BVH_CHILD, str(tmp_path)], capture_output=True, text=True,
+                       env=env, cwd=tests, timeout=120)
+    assert r.returncode == 0, r.stderr
+    st = json.loads(r.stdout.strip().splitlines()[-1])
+    assert st["during"]["errors"] > 0 and st["during"]["connected"]  # reported, the take goes on
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["take.bvh"]
+    rng = np.random.default_rng(9)
+    poses = [make_pose(random_pose_aa(rng), t_ns=k * 33_333_333) for k in range(150)]
+    joints, ft, rows = parse_bvh((tmp_path / "take.bvh").read_text())
+    assert len(rows) == 150 and st["end"]["frames"] == 150 and st["end"]["buffered"] == 0
+    for p, row in zip(poses, rows, strict=True):
+        got = bvh_fk(joints, row)
+        for j, name in enumerate(SMPL_JOINTS):
+            np.testing.assert_allclose(got[name], p.joints_m[j], atol=2e-5)
+    assert r.stderr.count("File too large") == 1, r.stderr  # the refusal, once
+    assert r.stderr.count("writable again") == 1, r.stderr

@@ -15,13 +15,17 @@ posed pelvis position, the root OFFSET is 0.
 Frames are evenly spaced: each pose goes to the slot of a fixed time grid nearest its
 timestamp, the slots of a gap interpolated (:class:`BvhWriter`). Written as it goes (after
 the first 30 frames): the header's ``Frames:`` field is fixed-width and patched on every
-flush, so a crash leaves a readable file.
+flush, so a crash leaves a readable file. A write the disk refuses (full) keeps the take: the
+file is cut back to its last whole frame, the frames wait in memory (up to ``MAX_BUFFERED``;
+beyond, the oldest are counted as ``lost``) and the write is tried again every ``RETRY_S``
+(the refusal and the recovery logged once each), as the AMASS sink does.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +42,8 @@ log = logging.getLogger(__name__)
 ORDER = "zxy"
 _FRAMES_W = 10
 END_SITE_M = 0.05
+RETRY_S = 1.0  # a write the disk refused (full) is tried again this often
+MAX_BUFFERED = 36_000  # frames held in memory while the disk refuses them (10 min at 60 fps, ~27 MB)
 
 
 def hierarchy(offsets_m: np.ndarray) -> str:
@@ -127,16 +133,28 @@ class BvhWriter:
     interpolating between the poses around it (``filled``); a pose that falls
     in an already written slot is left out (``merged``: a pose rate above
     ``fps``); after a long silence the grid restarts at the next pose.
+
+    The file is written unbuffered, a frame line as it comes. A write the disk refuses (full)
+    cuts the file back to its last whole frame and keeps the frames in memory (``buffered``;
+    beyond ``MAX_BUFFERED`` the oldest are ``lost``), tried again every ``RETRY_S``: the
+    ``Frames:`` field always counts the whole frames in the file.
     """
 
     def __init__(self, path: str | Path, fps: float | None = None, settle: int = 30) -> None:
         self.path = Path(path)
         self.fps = fps
         self.settle = max(1, int(settle))
-        self.frames = 0  # frames in the file
+        self.frames = 0  # frames of the take (in the file, or in memory while the disk refuses them)
         self.skipped = 0  # non-finite poses
         self.filled = 0  # slots of a gap, interpolated
-        self._f = None
+        self.lost = 0  # frames dropped from memory while the disk refused them (beyond MAX_BUFFERED)
+        self._f: int | None = None  # the file's descriptor (unbuffered: what is written is on disk or refused)
+        self._head: bytes | None = None  # the header, until it is on disk
+        self._buf: list[bytes] = []  # frame lines not on disk yet
+        self._good = 0  # bytes of the file known whole
+        self._on_disk = 0  # frames in the file
+        self._failing = False  # the last write was refused: tried again at _retry_at
+        self._retry_at = 0.0
         self._pending: list[tuple[int, np.ndarray, np.ndarray]] = []  # (t_ns, pose_aa, joints) until the skeleton is set
         self._offsets: list[np.ndarray] = []
         self._frames_at = 0
@@ -144,21 +162,75 @@ class BvhWriter:
         self._angles: np.ndarray | None = None  # the last frame's ZXY angles (degrees)
 
     def _start(self) -> None:
-        off = np.median(np.array(self._offsets), axis=0)
-        self._grid = GridResampler(grid_spacing([t for t, _, _ in self._pending], self.fps))
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        off = np.median(np.array(self._offsets[: self.settle]), axis=0)
+        grid = GridResampler(grid_spacing([t for t, _, _ in self._pending], self.fps))
         try:
-            self._f = open(self.path, "w+", encoding="ascii", newline="\n")  # noqa: SIM115 - kept open
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._f = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
         except OSError as e:
             raise RecordingError(f"{self.path}: cannot write BVH: {e}") from e
-        self._f.write(hierarchy(off))
-        self._f.write("MOTION\n")
-        self._frames_at = self._f.tell() + len("Frames: ")
-        self._f.write(f"Frames: {0:0{_FRAMES_W}d}\n")
-        self._f.write(f"Frame Time: {self._grid.dt:12.8f}\n")
-        for t, aa, J in self._pending:
+        self._grid = grid
+        head = hierarchy(off) + "MOTION\n" + "Frames: "
+        self._frames_at = len(head)
+        head += f"{0:0{_FRAMES_W}d}\n" + f"Frame Time: {self._grid.dt:12.8f}\n"
+        self._head = head.encode("ascii")
+        pending, self._pending = self._pending, []
+        for t, aa, J in pending:
             self._emit(t, aa, J[0])
-        self._pending.clear()
+        self._drain()
+
+    def _append(self, data: bytes) -> None:
+        """Append all of ``data``; on an error the file is cut back to its last whole part."""
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(self._f, view):]
+        except OSError:
+            try:
+                os.ftruncate(self._f, self._good)
+                os.lseek(self._f, self._good, os.SEEK_SET)
+            except OSError:
+                pass
+            raise
+        self._good += len(data)
+
+    def _drain(self, force: bool = False) -> None:
+        """What is not on disk yet (the header, frame lines) onto it; while the disk refuses,
+        tried again every RETRY_S (``force``: now). A refusal keeps it all in memory
+        (RecordingError; the first one and the recovery are logged)."""
+        if self._f is None or (self._head is None and not self._buf):
+            return
+        if self._failing and not force and time.monotonic() < self._retry_at:
+            return
+        try:
+            if self._head is not None:
+                self._append(self._head)
+                self._head = None
+            while self._buf:
+                part = self._buf[:60]
+                self._append(b"".join(part))
+                del self._buf[: len(part)]
+                self._on_disk += len(part)
+        except OSError as e:
+            self._retry_at = time.monotonic() + RETRY_S
+            msg = f"{self.path}: cannot write ({e}); {len(self._buf)} frames kept in memory, retried"
+            if not self._failing:
+                log.warning("%s; the take goes on in memory (up to %d frames)", msg, MAX_BUFFERED)
+            self._failing = True
+            raise RecordingError(msg) from e
+        if self._failing:
+            log.warning("%s: writable again, the take's buffered frames are on disk", self.path)
+            self._failing = False
+
+    @property
+    def buffered(self) -> int:
+        """Frames waiting in memory for the disk (poses, while the file cannot be created)."""
+        return len(self._buf) + (len(self._pending) if self._failing and self._f is None else 0)
+
+    @property
+    def waiting(self) -> bool:
+        """Something waits for the disk (frames, the header, a file not created yet)."""
+        return bool(self._buf) or self._head is not None or (self._f is None and len(self._pending) >= self.settle)
 
     def _emit(self, t_ns: int, aa: np.ndarray, root: np.ndarray) -> None:
         """Hand the pose to the grid; write the frames that became final (a slot's frame is
@@ -173,8 +245,14 @@ class BvhWriter:
             else:
                 aa, root = aa1, r1
             self._angles = motion_angles(aa, self._angles)  # on from the frame before
-            self._f.write(motion_line(aa, root, self._angles))
+            self._buf.append(motion_line(aa, root, self._angles).encode("ascii"))
             self.frames += 1
+        if len(self._buf) > MAX_BUFFERED:
+            drop = len(self._buf) - MAX_BUFFERED
+            del self._buf[:drop]
+            self.lost += drop
+            self.frames -= drop
+        self._drain()  # written as it goes (while the disk refuses: every RETRY_S)
 
     def write(self, pose) -> bool:
         if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
@@ -183,10 +261,15 @@ class BvhWriter:
         aa, J, _ = to_yup(pose)
         t = int(pose.timestamp_ns)
         if self._f is None:
-            self._offsets.append(rest_offsets(aa, J, pose.scale) * pose.scale)
+            if len(self._offsets) < self.settle:
+                self._offsets.append(rest_offsets(aa, J, pose.scale) * pose.scale)
             self._pending.append((t, aa, J))
+            if len(self._pending) > MAX_BUFFERED:  # the file cannot be created (a read-only folder)
+                drop = len(self._pending) - MAX_BUFFERED
+                del self._pending[:drop]
+                self.lost += drop
             if len(self._pending) >= self.settle:
-                self._start()
+                self._create()
         else:
             self._emit(t, aa, J[0])
         return True
@@ -205,22 +288,65 @@ class BvhWriter:
         """What came on disk (``last``: the latest pose's frame too, which the grid otherwise
         holds until a pose for a later slot comes; the periodic flush leaves it)."""
         if self._f is None:
+            if len(self._pending) >= self.settle:  # settled, but the file could not be created
+                self._create()
             return  # still settling: nothing on disk yet (close() writes what there is)
-        if last:
-            self._write_frames(self._grid.finish())
-        end = self._f.tell()
-        self._f.seek(self._frames_at)
-        self._f.write(f"{self.frames:0{_FRAMES_W}d}")
-        self._f.seek(end)
-        self._f.flush()
-        os.fsync(self._f.fileno())
+        try:
+            if last:
+                self._write_frames(self._grid.finish())
+            self._drain()
+        finally:
+            self._patch()
+
+    def _create(self, force: bool = False) -> None:
+        """The file started with the poses held for it; one that cannot be created (a read-only
+        or removed folder) is tried again every RETRY_S (``force``: now), the poses waiting in
+        memory, the first refusal logged."""
+        if not force and time.monotonic() < self._retry_at:
+            return
+        try:
+            self._start()
+        except RecordingError as e:
+            if self._f is None:  # (created, its writes refused: _drain reported it)
+                self._retry_at = time.monotonic() + RETRY_S
+                if not self._failing:
+                    log.warning("%s; the take waits in memory (up to %d frames)", e, MAX_BUFFERED)
+                self._failing = True
+            raise
+
+    def _patch(self) -> None:
+        """The ``Frames:`` field set to the whole frames in the file (in place: no room needed)."""
+        if self._head is not None:  # the header itself is not on disk yet
+            return
+        try:
+            os.pwrite(self._f, f"{self._on_disk:0{_FRAMES_W}d}".encode("ascii"), self._frames_at)
+            os.fsync(self._f)
+        except OSError as e:
+            raise RecordingError(f"{self.path}: cannot write ({e})") from e
 
     def close(self) -> None:
+        """The rest onto disk and the file closed. Frames the disk still refuses are lost:
+        RecordingError says how many (the file holds the whole frames before them)."""
         if self._f is None and self._pending:
-            self._start()
-        if self._f is not None:
-            self.flush()
-            self._f.close()
+            self._create(force=True)
+        if self._f is None:
+            return
+        try:
+            if self._grid is not None:
+                self._write_frames(self._grid.finish())
+            self._drain(force=True)
+        except RecordingError as e:
+            unsaved = len(self._buf)
+            self._patch_and_close()
+            raise RecordingError(f"{e}: {unsaved} frames could not be written; the file has the "
+                                 f"{self._on_disk} before them") from e  # fmt: skip
+        self._patch_and_close()
+
+    def _patch_and_close(self) -> None:
+        try:
+            self._patch()
+        finally:
+            os.close(self._f)
             self._f = None
 
 
@@ -230,13 +356,15 @@ class BvhSink(EventSink):
 
     def __init__(self, cfg, path: Path) -> None:
         super().__init__(cfg.sink_name, max(cfg.queue, 64))  # files want every pose: a deeper queue
-        self.path = path
+        self.path = self._asked = path
         self.fps = cfg.fps
         self.writer: BvhWriter | None = None
         self._since_flush = 0
 
     def _open(self) -> None:
-        self.path = take_path(self.path)  # never over an earlier take (a reload, a restart)
+        # never over an earlier take (a reload, a restart); the name asked for, not the last
+        # take's (an open after a fault named the next take take-2-2.bvh)
+        self.path = take_path(self._asked)
         self.writer = BvhWriter(self.path, self.fps)
 
     def _handle(self, pose) -> None:
@@ -248,7 +376,8 @@ class BvhSink(EventSink):
 
     def _idle(self) -> None:
         # no pose for a while (the camera stopped, nobody in view): what came is on disk
-        if self.writer is not None and (self._since_flush or self.writer.holds_a_frame):
+        # (and while the disk refuses them, the frames in memory are tried again)
+        if self.writer is not None and (self._since_flush or self.writer.holds_a_frame or self.writer.waiting):
             self.writer.flush()
             self._since_flush = 0
 
@@ -263,4 +392,5 @@ class BvhSink(EventSink):
     def stats(self) -> dict:
         w = self.writer
         return {**super().stats(), "frames": w.frames if w else 0, "skipped_nonfinite": w.skipped if w else 0,
-                "filled": w.filled if w else 0, "merged": w.merged if w else 0, "path": str(self.path)}
+                "filled": w.filled if w else 0, "merged": w.merged if w else 0, "path": str(self.path),
+                "buffered": w.buffered if w else 0, "lost": w.lost if w else 0}
