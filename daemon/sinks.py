@@ -28,6 +28,9 @@ from mocapd.drivers.outputs.safety import EstopLatch, SafetyLayer, check_wire
 from mocapd.fitting.types import BodyPose
 
 log = logging.getLogger(__name__)
+# a hardware sink whose link is down under a latched e-stop tries to connect (to send the
+# safe-off) at least this often, whatever its back-off
+ESTOP_RETRY_S = 0.2
 
 
 class _RateMeter:
@@ -325,15 +328,15 @@ class HardwareSink(Sink):
             self._error(e)
             self.driver.close()
             self._run_log(now, ("retry", type(e)), logging.WARNING, "output %s: %s; retry in %.1f s",
-                          self.name, e, self._backoff)
-            self._retry_later(now)
+                          self.name, e, self._retry_later(now))
             return
         except Exception as e:  # not a device fault (a bug, a value a library refuses): reported
             # and retried as one, with its back-off (it was a tick fault: retried on every tick,
             # and its run of failing ticks latched the shared e-stop, a clear tripping it again);
             # its traceback once per kind, a line per retry. The port is not left open (unowned:
-            # the next connect opened it again beside it)
-            self._retry_later(now)
+            # the next connect opened it again beside it). (Not sooner under an e-stop: a bug is
+            # not a link coming back, and each retry logs a line)
+            self._retry_later(now, estop_soon=False)
             if ("connecting failed", type(e)) not in self._faults_logged:
                 self._faults_logged.add(("connecting failed", type(e)))
                 log.exception("output %s: connecting failed (%s); retry in %.1f s", self.name, e,
@@ -421,16 +424,22 @@ class HardwareSink(Sink):
 
     def _lost(self, e: Exception, now: float) -> None:
         self._error(e)
-        self._run_log(now, ("lost", type(e)), logging.WARNING,
-                      "output %s: %s; reconnecting in %.1f s (other sinks carry on)", self.name, e, self._backoff)
         self.driver.close()
         self.connected = False
-        self._retry_later(now)
+        self._run_log(now, ("lost", type(e)), logging.WARNING,
+                      "output %s: %s; reconnecting in %.1f s (other sinks carry on)", self.name, e,
+                      self._retry_later(now))  # fmt: skip
 
-    def _retry_later(self, now: float) -> None:
-        """The next connection attempt after the back-off, which doubles (up to reconnect_max_s)."""
-        self._next_retry = now + self._backoff
+    def _retry_later(self, now: float, estop_soon: bool = True) -> float:
+        """The next connection attempt after the back-off, which doubles (up to reconnect_max_s);
+        after a device fault under a latched e-stop (``estop_soon``) after at most
+        ESTOP_RETRY_S: the safe-off waits for the link, and goes out soon after it is back (it
+        waited for the grown back-off, up to 5 s, the actuators on their last command
+        meanwhile). Returns the wait."""
+        wait = min(self._backoff, ESTOP_RETRY_S) if estop_soon and self.latch.tripped else self._backoff
+        self._next_retry = now + wait
         self._backoff = min(self._backoff * 2, self.reconnect_max_s)
+        return wait
 
     def active_estop_input(self) -> str | None:
         """The e-stop input path when it is active now (read at once, not rate-limited), else None."""

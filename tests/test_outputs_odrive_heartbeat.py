@@ -178,3 +178,36 @@ def test_a_node_that_stays_silent_logs_its_fault_once_not_at_every_reconnect(rig
         fake.answer.clear()  # a new run of faults is logged again
         run(sink, fake, t, 3.0, pump_every=5)
         assert any(r.levelno == logging.WARNING and "no heartbeat" in r.getMessage() for r in caplog.records)
+
+
+def test_an_e_stop_while_the_bus_is_down_reaches_the_nodes_soon_after_it_is_back(rig, monkeypatch):
+    """The bus goes down (bus-off: every send refused) long enough for the back-off to grow to
+    5 s; an e-stop then finds the link down, its immediate attempt fails too; the bus comes
+    back: the safe-off (IDLE) must reach the nodes within a fraction of a second, not at the
+    grown back-off's next retry (the nodes stayed in closed loop on their last command for up
+    to 5 s under the latched e-stop, or for all of it when it was cleared before)."""
+    import errno
+
+    import can.interfaces.virtual as virtual
+
+    sink, fake = rig()
+    t = run(sink, fake, 0.0, 1.0)
+    assert set(fake.state.values()) == {odrive.AXIS_STATE_CLOSED_LOOP}
+    real_send = virtual.VirtualBus.send
+    down = {"on": True}
+
+    def send(bus, msg, timeout=None):
+        if down["on"] and bus is not fake.bus:
+            raise can.CanOperationError("bus-off", error_code=errno.ENETDOWN)
+        return real_send(bus, msg, timeout)
+
+    monkeypatch.setattr(virtual.VirtualBus, "send", send)
+    t = run(sink, fake, t, 8.0)  # faults at 0.1, 0.2, ... 3.2 s apart: the next retry 5 s away
+    assert not sink.connected and sink._backoff == sink.reconnect_max_s
+    sink.latch.trip("test")
+    t = run(sink, fake, t, 0.2)  # the attempt at once fails: the bus is still down
+    assert not sink.connected
+    down["on"] = False
+    run(sink, fake, t, 0.6)
+    assert set(fake.state.values()) == {odrive.AXIS_STATE_IDLE}  # the off went out
+    assert sink.connected and sink.stats()["state"] == "estop"
