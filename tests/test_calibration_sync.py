@@ -45,6 +45,16 @@ def _track(cam, t_s, stamps_ns, noise_px=1.0, seed=0, still=False):
     return Track(np.asarray(stamps_ns, np.int64), uv, np.full(uv.shape[:2], 0.9))
 
 
+def _keypoint_files(tmp_path, tracks) -> list[Path]:
+    """Each Track as the .npz `mocapd keypoints` writes (what `calibrate sync` reads)."""
+    files = []
+    for n, tr in tracks.items():
+        files.append(tmp_path / f"{n}.npz")
+        np.savez(files[-1], camera=np.array(n), timestamps_ns=tr.t_ns, kp2d=tr.uv_px, conf=tr.conf,
+                 size_wh=np.array([1280, 720]))
+    return files
+
+
 @pytest.mark.parametrize("offset_ms", [37.0, -250.0, 0.0, 8.0])
 def test_a_known_offset_is_found_through_the_calibration(offset_ms):
     """Camera b's file starts ``offset_ms`` later than a's (so it stamps each moment that much
@@ -121,11 +131,7 @@ def test_a_view_that_never_sees_the_person_is_not_said_to_be_still(tmp_path, cap
     r = estimate_offset(a, tracks["a"], b, tracks["b"], max_offset_s=1.0)
     assert not r.reliable and r.frames == 0 and "0 frame(s)" in r.problem and "hardly moved" not in r.problem
     save_calibration({"a": a, "b": b}, tmp_path / "calib.toml")
-    files = []
-    for n, tr in tracks.items():
-        files.append(tmp_path / f"{n}.npz")
-        np.savez(files[-1], camera=np.array(n), timestamps_ns=tr.t_ns, kp2d=tr.uv_px, conf=tr.conf,
-                 size_wh=np.array([1280, 720]))
+    files = _keypoint_files(tmp_path, tracks)
     capsys.readouterr()
     assert cli(["calibrate", "sync", "--calib", str(tmp_path / "calib.toml"), *map(str, files)]) == 1
     out = capsys.readouterr().out
@@ -541,11 +547,7 @@ def test_pairs_timed_directly_agree_with_offsets_that_add_up_and_name_one_that_d
     from mocapd.daemon.cli import main as cli
 
     save_calibration(cams, tmp_path / "calib.toml")
-    files = []
-    for n, tr in tracks.items():
-        files.append(tmp_path / f"{n}.npz")
-        np.savez(files[-1], camera=np.array(n), timestamps_ns=tr.t_ns, kp2d=tr.uv_px, conf=tr.conf,
-                 size_wh=np.array([1280, 720]))
+    files = _keypoint_files(tmp_path, tracks)
     capsys.readouterr()
     assert cli(["calibrate", "sync", "--calib", str(tmp_path / "calib.toml"), *map(str, files),
                 "--max-offset-s", "1"]) == 0
