@@ -1013,13 +1013,17 @@ class Pipeline:
             return {}
         names = [c.name for c in self.cfg.cameras]
         missing = [n for n in names if n not in cams]
-        if missing and len(cams) >= len(names):
-            # names differ (e.g. cam01 vs cam_1): match by order, as Pose2Sim does
+        if len(missing) == len(names) and len(cams) >= len(names):
+            # no name in common (e.g. cam01 vs cam_1): match by order, as Pose2Sim does. Only
+            # then: one unknown name among matching ones gave every camera another's pose
             ordered = list(cams.values())
-            log.info("calibration names %s do not match cameras %s: matching by order", list(cams), names)
+            log.warning("calibration names %s do not match cameras %s: matching by order (%s)", list(cams),
+                        names, ", ".join(f"{n} <- {ordered[i].name}" for i, n in enumerate(names)))
             cams = {n: dataclasses.replace(ordered[i], name=n) for i, n in enumerate(names)}
         elif missing:
-            log.warning("cameras %s have no calibration: they use their FOV and no extrinsics", missing)
+            spare = [k for k in cams if k not in names]
+            log.warning("cameras %s have no calibration: they use their FOV and no extrinsics%s", missing,
+                        f" (the calibration's {spare} match no camera: renamed?)" if spare else "")
         return {n: cams[n] for n in names if n in cams}
 
     @property

@@ -1463,3 +1463,34 @@ def test_a_camera_late_count_read_while_its_source_closes_stays_whole():
         t.join(5)
     assert src.closed and w.src is None and w.late_skipped == 5
     assert seen and all(n == 5 for n in seen), seen
+
+
+def test_calibration_names_that_partly_match_keep_the_matching_cameras_by_name(caplog):
+    """A rig of cam0, cam1, cam2 with a calibration of cam1, cam2, cam8, cam9 (cam0 renamed, or
+    calibrated under another name): cam1 and cam2 keep their own calibration and cam0 goes
+    uncalibrated, said with the calibration's unused cameras. Before, one unknown name sent the
+    whole rig to matching by order: cam1 took cam2's calibration and cam2 took cam8's, said at
+    INFO, and the replay triangulated with every pose wrong."""
+    calib = calibration_for(["cam1", "cam2", "cam8", "cam9"])
+    comp = make_components(FakeRig(fps=100), [FakeSink()], FakeFitter(), calib)
+    with caplog.at_level("INFO"):
+        pipe = Pipeline(config(3, calibrated=True), comp)
+    assert set(pipe.calibration) == {"cam1", "cam2"}
+    assert pipe.calibration["cam1"] is calib["cam1"] and pipe.calibration["cam2"] is calib["cam2"]
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert any("cam0" in m and "cam8" in m and "cam9" in m for m in warned), warned
+    assert "matching by order" not in caplog.text
+
+
+def test_calibration_names_none_of_which_match_are_matched_by_order_and_said(caplog):
+    """No configured name in the calibration (Pose2Sim's cam_0.. against file stems): by order,
+    as documented, and the log says which calibration camera each camera took."""
+    calib = calibration_for(["cam_a", "cam_b", "cam_c"])
+    comp = make_components(FakeRig(fps=100), [FakeSink()], FakeFitter(), calib)
+    with caplog.at_level("INFO"):
+        pipe = Pipeline(config(2, calibrated=True), comp)
+    assert list(pipe.calibration) == ["cam0", "cam1"]
+    np.testing.assert_array_equal(pipe.calibration["cam0"].R, calib["cam_a"].R)
+    np.testing.assert_array_equal(pipe.calibration["cam1"].R, calib["cam_b"].R)
+    assert pipe.calibration["cam1"].name == "cam1"
+    assert "cam0 <- cam_a" in caplog.text and "cam1 <- cam_b" in caplog.text, caplog.text
