@@ -65,6 +65,12 @@ def _tracks(inputs: list[str]):
     return tracks, sizes, None
 
 
+def _npz_camera(path: str) -> str | None:
+    """The camera a `mocapd keypoints` .npz is of (read back to name it in an error)."""
+    with np.load(Path(path).expanduser(), allow_pickle=False) as d:
+        return str(d["camera"]) if "camera" in d else None
+
+
 def main(args) -> int:
     from mocapd.calibration.formats import load_calibration
     from mocapd.calibration.sync import MIN_FRAMES, estimate_offset, pair_checks
@@ -85,7 +91,14 @@ def main(args) -> int:
     ref = args.ref or names[0]
     if ref not in tracks:
         raise ConfigError(f"--ref {ref!r}: no keypoints of that camera (have {names})")
-    cams = {n: calib[n].for_image_size(tuple(sizes[n])) if sizes.get(n) else calib[n] for n in names}
+    cams = {}
+    for n in names:
+        try:
+            cams[n] = calib[n].for_image_size(tuple(sizes[n])) if sizes.get(n) else calib[n]
+        except ValueError as e:  # (a traceback before)
+            src = args.inputs[0] if from_recording else next(
+                p for p in args.inputs if _npz_camera(p) == n)
+            raise ConfigError(f"{src}: {e} (calibration {args.calib or 'of the recording'})") from e
     # (a recording's stamps already carry its cameras' offsets: what is found is on top of them)
     recorded = " on top of any time_offset_ms it was recorded with" if from_recording else ""
     print(f"offsets against {ref} (add to each camera's frame times: [[cameras]] time_offset_ms{recorded})")

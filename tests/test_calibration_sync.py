@@ -133,6 +133,28 @@ def test_a_view_that_never_sees_the_person_is_not_said_to_be_still(tmp_path, cap
     assert "0 frame(s)" in line and "hardly moved" not in line, out
 
 
+def test_calibrate_sync_names_the_file_whose_frames_the_calibration_does_not_fit(tmp_path, capsys):
+    """Keypoints of 1280x720 frames against a calibration of another shape (its size written
+    [height, width]): a ConfigError naming the camera, its .npz and the calibration; it was
+    the ValueError of CameraModel.for_image_size as a traceback."""
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.cli import main as cli
+
+    a, b = _rig()
+    t = np.arange(60) / FPS
+    save_calibration({"a": a, "b": b.with_intrinsics(size_wh=(720, 1280))}, tmp_path / "calib.toml")
+    files = []
+    for n, cam in (("a", a), ("b", b)):
+        tr = _track(cam, t, t * 1e9)
+        files.append(tmp_path / f"{n}.npz")
+        np.savez(files[-1], camera=np.array(n), timestamps_ns=tr.t_ns, kp2d=tr.uv_px, conf=tr.conf,
+                 size_wh=np.array([1280, 720]))
+    capsys.readouterr()
+    assert cli(["calibrate", "sync", "--calib", str(tmp_path / "calib.toml"), *map(str, files)]) == 2
+    msg = capsys.readouterr().err
+    assert "'b'" in msg and "b.npz" in msg and "calib.toml" in msg and "720x1280" in msg, msg
+
+
 def test_frame_times_that_do_not_increase_are_refused():
     a, b = _rig()
     t = np.arange(20) / FPS
