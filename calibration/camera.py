@@ -223,7 +223,9 @@ class CameraModel:
             s = max(sx, sy)
             return self.scaled(s).with_intrinsics(size_wh=(w, h))
         hint = ""
-        if abs(w / h0 - h / w0) < 0.005:  # (frames turned by 90 degrees, or a size written [h, w])
+        # frames turned by 90 degrees, or a size written [h, w]: the turned calibration fits them
+        # (same aspect within the crop tolerance: a resolution change, a small crop, or both)
+        if abs((w / h0) / (h / w0) - 1) <= rtol:
             hint = (" (the frames are the calibration turned by 90 degrees: a camera's `rotate`, or a "
                     "calibration size written [height, width]? It is [width, height])")
         raise ValueError(f"camera {self.name!r}: calibrated at {w0}x{h0}, frames are {w}x{h}: "

@@ -135,8 +135,10 @@ def test_for_image_size_near_aspect_and_one_sided_crop():
     with pytest.raises(ValueError, match="neither a resolution change nor a small crop") as e:
         CameraModel.from_fov("c", (1088, 1920), 40.0).for_image_size((1080, 1000))
     assert "90 degrees" not in str(e.value)
-    # frames of the calibration's size turned (a size written [h, w], or `rotate`): said so
-    for wh in ((1920, 1088), (960, 544)):
+    # frames of the calibration's size turned (a size written [h, w], or `rotate`): said so,
+    # also when the turned size is one the crop tolerance fits (the Pose2Sim demo's 1080 px
+    # wide videos of its 1088 px sensor: the hint was left out)
+    for wh in ((1920, 1088), (960, 544), (1920, 1080), (960, 540)):
         with pytest.raises(ValueError, match=r"turned by 90 degrees.*\[width, height\]"):
             CameraModel.from_fov("c", (1088, 1920), 40.0).for_image_size(wh)
 
