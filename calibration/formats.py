@@ -117,7 +117,28 @@ def calibration_from_dict(doc: Mapping, source: str = "<calibration>") -> tuple[
         cams[cam.name] = cam
     if not cams:
         raise ConfigError(f"{source}: no camera table (a table with a 'matrix' key) found")
+    _warn_if_millimetres(cams, source)
     return cams, meta
+
+
+#: cameras further apart than this (metres) are taken for a translation written in millimetres
+MAX_PLAUSIBLE_BASELINE_M = 100.0
+
+
+def _warn_if_millimetres(cams: Mapping[str, CameraModel], source: str) -> None:
+    """Warn when the widest pair of cameras is over MAX_PLAUSIBLE_BASELINE_M apart: a
+    translation in millimetres (the layout's is metres) reads as a rig kilometres wide, whose
+    triangulated person is a thousand times too big (not refused: a wide rig may be real)."""
+    names = list(cams)
+    centres = {n: cams[n].center_world for n in names}
+    pairs = [(float(np.linalg.norm(centres[a] - centres[b])), a, b)
+             for i, a in enumerate(names) for b in names[i + 1:]]
+    if not pairs:
+        return
+    d, a, b = max(pairs)
+    if d > MAX_PLAUSIBLE_BASELINE_M:
+        log.warning("%s: cameras %s and %s are %.0f m apart: is translation in millimetres? (it is metres: "
+                    "divide it by 1000)", source, a, b, d)
 
 
 def save_calibration(cams: Mapping[str, CameraModel] | list[CameraModel], path: str | Path,

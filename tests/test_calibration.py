@@ -784,3 +784,20 @@ def test_a_size_that_is_not_width_and_height_is_refused_naming_the_camera(tmp_pa
         with pytest.raises(ConfigError, match=r"s\.toml: \[cam_0\]: camera 'cam01': size must be "
                                               r"\[width, height\] in pixels, got "):
             load_calibration(p)
+
+
+def test_a_rig_kilometres_wide_is_said_to_be_in_millimetres_perhaps(tmp_path, caplog):
+    """translation written in millimetres (the TOML's is metres): the demo's rig came out
+    cameras 2.9-6.7 km apart without a word, and its replay triangulated a person 1.6 km tall
+    (NaN fits, tracking 30 %). Loading it warns, naming the file, the widest pair and the
+    likely cause; a rig of a few metres says nothing."""
+    cams = ring_rig(3)
+    save_calibration({c.name: c for c in cams}, tmp_path / "m.toml")
+    save_calibration({c.name: c.with_pose(c.R, c.t * 1000) for c in cams}, tmp_path / "mm.toml")
+    with caplog.at_level("WARNING"):
+        load_calibration(tmp_path / "m.toml")
+    assert not caplog.records
+    with caplog.at_level("WARNING"):
+        load_calibration(tmp_path / "mm.toml")
+    msg = " ".join(r.getMessage() for r in caplog.records)
+    assert "mm.toml" in msg and "millimetres" in msg and "5196 m" in msg and "cam01" in msg, msg
