@@ -59,7 +59,8 @@ def add_arguments(p) -> None:
     pi = sub.add_parser("intrinsics", help="one camera's intrinsics from board images or a video")
     pi.add_argument("images", nargs="+", help="image files, folders or videos of the board")
     _board_args(pi)
-    pi.add_argument("--name", default=None, help="camera name (default: the first image's folder name)")
+    pi.add_argument("--name", default=None, help="camera name (default: a video's file name, images' folder "
+                    "name; its camN part when it has one)")
     pi.add_argument("--k3", action="store_true", help="also fit the k3 radial term")
     pi.add_argument("--png", default=None, help="detections contact sheet (default: beside --out); an existing "
                     "file is replaced only when it is a sheet this command wrote")
@@ -246,6 +247,7 @@ def _merge_into(out: Path, cams: dict, metadata: dict) -> tuple[dict, dict]:
 def _intrinsics(args) -> int:
     from mocapd.calibration.intrinsics import (
         DETECTIONS_IMAGE_MARK,
+        VIDEO_SUFFIXES,
         calibrate_intrinsics,
         image_out_problem,
     )
@@ -255,7 +257,12 @@ def _intrinsics(args) -> int:
     board = _board(args)
     out = _out_toml(args.out)
     first = Path(args.images[0])
-    folder = first.name if first.is_dir() else first.parent.name
+    # a video is its camera's own (videos/cam02.mp4: cam02, not "videos", which every video of
+    # that folder took, each replacing the last in --out); images are named after their folder
+    if first.is_file() and first.suffix.lower() in VIDEO_SUFFIXES:
+        folder = first.stem
+    else:
+        folder = first.name if first.is_dir() else first.parent.name
     m = re.search(r"cam[_-]?\d+", folder, re.IGNORECASE)
     name = args.name or (m.group(0) if m else folder) or "cam"
     png = Path(args.png) if args.png else out.with_name(f"{out.stem}_{name}_detections.png")
@@ -278,7 +285,8 @@ def _intrinsics(args) -> int:
     meta[f"intrinsics_rms_px_{name}"] = round(res.rms_px, 4)
     _save(cams, out, meta)
     print(res.summary())
-    print(f"wrote {out} ({len(cams)} cameras) and {png}")
+    replaced = f"; replaced camera {name}'s intrinsics (its pose kept)" if old is not None else ""
+    print(f"wrote {out} ({len(cams)} camera{'s' if len(cams) != 1 else ''}{replaced}) and {png}")
     return 0
 
 

@@ -157,6 +157,29 @@ def test_cli_intrinsics_merges_into_existing_file(tmp_path, capsys):
     assert main(argv[:-2]) == 0 and image_marked(tmp_path / "calib_cam07_detections.png", DETECTIONS_IMAGE_MARK)
 
 
+def test_cli_intrinsics_names_a_video_after_its_file_and_says_a_camera_it_replaces(tmp_path, capsys):
+    """videos/cam02.mp4 then videos/cam03.mp4 into one --out without --name: two cameras, cam02
+    and cam03. Both were named after the folder ("videos"), so the second replaced the first
+    without a word ("wrote ... (1 cameras)"). Calibrating a camera again says it replaced it."""
+    from mocapd.daemon.cli import main
+
+    board = Board("checkerboard", (7, 5), 0.04)
+    vids = tmp_path / "videos"
+    vids.mkdir()
+    views = rendered_views(board, 12, seed=3)
+    for n in ("cam02", "cam03_take1"):
+        write_video(vids / f"{n}.avi", views, 10.0)
+    out = tmp_path / "calib.toml"
+    argv = ["--corners", "7x5", "--square-mm", "40", "--out", str(out), "--no-progress", "--every-s", "0.1"]
+    assert main(["calibrate", "intrinsics", str(vids / "cam02.avi"), *argv]) == 0
+    assert main(["calibrate", "intrinsics", str(vids / "cam03_take1.avi"), *argv]) == 0
+    assert list(load_calibration(out)) == ["cam02", "cam03"]
+    capsys.readouterr()
+    assert main(["calibrate", "intrinsics", str(vids / "cam02.avi"), *argv]) == 0
+    assert "replaced camera cam02" in capsys.readouterr().out
+    assert list(load_calibration(out)) == ["cam02", "cam03"]
+
+
 def test_cli_board_png_is_detectable(tmp_path):
     from mocapd.daemon.cli import main
 
