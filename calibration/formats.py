@@ -121,6 +121,26 @@ def calibration_from_dict(doc: Mapping, source: str = "<calibration>") -> tuple[
     return cams, meta
 
 
+#: cameras of a rig closer together than this (metres) all stand at one place: no pose yet
+COINCIDENT_M = 1e-3
+
+
+def one_place_problem(cams: Mapping[str, CameraModel]) -> str | None:
+    """Why two or more cameras cannot triangulate together: all of them at one place (within
+    COINCIDENT_M), as a file of ``calibrate intrinsics`` has them (each at the world origin,
+    no pose yet): every ray from one point. None otherwise (one camera: nothing to
+    triangulate)."""
+    if len(cams) < 2:
+        return None
+    C = np.array([c.center_world for c in cams.values()])
+    if float(np.linalg.norm(C - C[0], axis=1).max()) >= COINCIDENT_M:
+        return None
+    at = "the world origin" if float(np.linalg.norm(C[0])) < COINCIDENT_M else f"[{', '.join(f'{v:+.3f}' for v in C[0])}] m"
+    return (f"cameras {', '.join(cams)} all stand at one place ({at}): the calibration holds intrinsics only "
+            "(`calibrate intrinsics` gives no pose), nothing to triangulate; give the rig's poses with "
+            "`mocapd calibrate extrinsics`, or use one camera")
+
+
 #: cameras further apart than this (metres) are taken for a translation written in millimetres
 MAX_PLAUSIBLE_BASELINE_M = 100.0
 

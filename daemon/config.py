@@ -775,7 +775,7 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     model_path = _check_model_path(_valid(ModelConfig, data.get("model")), base, probs)
     body = _check_body(_valid(FittingConfig, data.get("fitting")), base, probs, check_files)
     if check_files:
-        _check_rig(_valid(RigConfig, data.get("rig")), base, probs)
+        _check_rig(_valid(RigConfig, data.get("rig")), base, probs, [c.name for c in cams])
         _check_recording(_valid(RecordingConfig, data.get("recording")), base, probs)
     outs = _check_outputs(data, base, probs, check_files, user_keys)
     if probs.items or cfg is None:
@@ -841,16 +841,24 @@ def _check_body(f: FittingConfig | None, base: Config, probs: _Problems, check_f
     return fb
 
 
-def _check_rig(r: RigConfig | None, base: Config, probs: _Problems) -> None:
-    """``rig.calibration`` is read now, as the pipeline reads it at start."""
+def _check_rig(r: RigConfig | None, base: Config, probs: _Problems, names: list[str] = ()) -> None:
+    """``rig.calibration`` is read now, as the pipeline reads it at start; the cameras of it that
+    ``names`` take (by name; by order when no name is in common) standing all at one place (a
+    file of intrinsics only) are refused as the pipeline refuses them."""
     if r is None or r.calibration is None:
         return
-    from mocapd.calibration.formats import load_calibration
+    from mocapd.calibration.formats import load_calibration, one_place_problem
 
     try:
-        load_calibration(_resolve(base, r.calibration))
+        cams = load_calibration(_resolve(base, r.calibration))
     except (MocapError, OSError, ValueError, KeyError, TypeError, IndexError) as e:
         probs.add(("rig", "calibration"), str(e))
+        return
+    used = [n for n in cams if n in names]
+    if not used and len(cams) >= len(names):
+        used = list(cams)[: len(names)]
+    if (why := one_place_problem({n: cams[n] for n in used})) is not None:
+        probs.add(("rig", "calibration"), why)
 
 
 def _dir_problem(d: Path) -> str | None:

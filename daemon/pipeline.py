@@ -47,7 +47,7 @@ import numpy as np
 
 from mocapd.daemon.config import CameraConfig, Config, live_notes
 from mocapd.daemon.control import PERSON_ACTIONS
-from mocapd.daemon.errors import DeviceError, MocapError
+from mocapd.daemon.errors import ConfigError, DeviceError, MocapError
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
 from mocapd.fitting import rotations as rot
@@ -1024,7 +1024,12 @@ class Pipeline:
             spare = [k for k in cams if k not in names]
             log.warning("cameras %s have no calibration: they use their FOV and no extrinsics%s", missing,
                         f" (the calibration's {spare} match no camera: renamed?)" if spare else "")
-        return {n: cams[n] for n in names if n in cams}
+        out = {n: cams[n] for n in names if n in cams}
+        from mocapd.calibration.formats import one_place_problem
+
+        if (why := one_place_problem(out)) is not None:  # (it "triangulated" from one point)
+            raise ConfigError(f"rig calibration: {why}")
+        return out
 
     @property
     def multiview(self) -> bool:

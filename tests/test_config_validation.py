@@ -797,3 +797,17 @@ def test_the_daemon_warns_of_files_at_their_own_pace_beside_other_cameras(caplog
         pipe.stop(2)
     said = [r.getMessage() for r in caplog.records if "play their files as fast as they decode" in r.getMessage()]
     assert len(said) == (0 if lossless else 1) and (lossless or said[0].startswith("camera(s) a play"))
+
+
+def test_check_config_refuses_a_rig_calibration_of_intrinsics_only(tmp_path):
+    """A rig of two cameras whose [rig] calibration holds intrinsics only (both cameras at the
+    world origin, as `calibrate intrinsics` writes them): said at rig.calibration, as the
+    pipeline refuses it at start; with one camera of that file it is fine."""
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.calibration.formats import save_calibration
+
+    save_calibration([CameraModel.from_fov(n, (640, 480), 60.0) for n in ("cam0", "cam1")], tmp_path / "i.toml")
+    two = CAMERA + '[[cameras]]\nname = "cam1"\nkind = "fake"\n[rig]\ncalibration = "i.toml"\n'
+    ((line, k, msg),) = problems(write(tmp_path, two))
+    assert k == "rig.calibration" and "intrinsics only" in msg and "cam0, cam1" in msg, msg
+    load_config(write(tmp_path, CAMERA + '[rig]\ncalibration = "i.toml"\n'))

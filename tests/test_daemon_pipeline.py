@@ -1494,3 +1494,20 @@ def test_calibration_names_none_of_which_match_are_matched_by_order_and_said(cap
     np.testing.assert_array_equal(pipe.calibration["cam1"].R, calib["cam_b"].R)
     assert pipe.calibration["cam1"].name == "cam1"
     assert "cam0 <- cam_a" in caplog.text and "cam1 <- cam_b" in caplog.text, caplog.text
+
+
+def test_a_calibration_of_intrinsics_only_is_refused_for_a_rig_naming_why():
+    """`calibrate intrinsics` of each camera gives a file whose cameras all stand at the world
+    origin (no pose yet). Given to a two-camera replay it was "triangulated" (every ray from one
+    point: tracking 30 %, 161 keypoints held out as jumps, on the demo's first 10 frames) without
+    a word. Refused, saying that the file holds intrinsics only and what gives the poses."""
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.daemon.errors import ConfigError
+
+    calib = {n: CameraModel.from_fov(n, (W, H), 60.0) for n in ("cam0", "cam1")}
+    comp = make_components(FakeRig(fps=100), [FakeSink()], FakeFitter(), calib)
+    with pytest.raises(ConfigError, match=r"cam0, cam1.*one place.*intrinsics only.*calibrate extrinsics"):
+        Pipeline(config(2, calibrated=True), comp)
+    # one camera of such a file is a single view: nothing to triangulate, nothing refused
+    comp = make_components(FakeRig(fps=100), [FakeSink()], FakeFitter(), {"cam0": calib["cam0"]})
+    assert set(Pipeline(config(1, calibrated=True), comp).calibration) == {"cam0"}
