@@ -39,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--camera",
-        help="camera name in the calibration (default: matches the input's name, else the first)",
+        help="camera name in the calibration (default: the one the input's name matches, else the "
+        "calibration's only camera; with several and no match, an error)",
     )
     p.add_argument(
         "--hfov",
