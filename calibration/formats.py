@@ -242,28 +242,28 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
             intr = tag.find("intrinsic")
             tr = tag.find("transform")
             if intr is None or tr is None:
-                raise KeyError("intrinsic" if intr is None else "transform")
+                raise ValueError(f"no <{'intrinsic' if intr is None else 'transform'}> element")
             fov = tag.find("fov_video")
-            left = float(fov.get("left", 0)) if fov is not None else 0.0
-            top = float(fov.get("top", 0)) if fov is not None else 0.0
+            left = _num(fov, "left", 0) if fov is not None else 0.0
+            top = _num(fov, "top", 0) if fov is not None else 0.0
             if fov is not None:
-                w = (float(fov.get("right")) - left + 1) / b
-                h = (float(fov.get("bottom")) - top + 1) / b
+                w = (_num(fov, "right") - left + 1) / b
+                h = (_num(fov, "bottom") - top + 1) / b
             else:
-                w = (float(intr.get("sensorMaxU")) - float(intr.get("sensorMinU", 0))) / QCA_SUBPIXELS / b + 1
-                h = (float(intr.get("sensorMaxV")) - float(intr.get("sensorMinV", 0))) / QCA_SUBPIXELS / b + 1
-            fx = float(intr.get("focalLengthU")) / QCA_SUBPIXELS / b
-            fy = float(intr.get("focalLengthV")) / QCA_SUBPIXELS / b
-            cx = float(intr.get("centerPointU")) / QCA_SUBPIXELS / b - left / b
-            cy = float(intr.get("centerPointV")) / QCA_SUBPIXELS / b - top / b
-            skew = float(intr.get("skew", 0.0)) / QCA_SUBPIXELS / b
-            k1 = float(intr.get("radialDistortion1", 0.0))
-            k2 = float(intr.get("radialDistortion2", 0.0))
-            k3 = float(intr.get("radialDistortion3", 0.0))
-            p1 = float(intr.get("tangentalDistortion1", 0.0))
-            p2 = float(intr.get("tangentalDistortion2", 0.0))
-            r = [float(tr.get(f"r{a}{c}")) for a in (1, 2, 3) for c in (1, 2, 3)]
-            centre_m = np.array([float(tr.get(k)) for k in ("x", "y", "z")]) / 1000.0
+                w = (_num(intr, "sensorMaxU") - _num(intr, "sensorMinU", 0)) / QCA_SUBPIXELS / b + 1
+                h = (_num(intr, "sensorMaxV") - _num(intr, "sensorMinV", 0)) / QCA_SUBPIXELS / b + 1
+            fx = _num(intr, "focalLengthU") / QCA_SUBPIXELS / b
+            fy = _num(intr, "focalLengthV") / QCA_SUBPIXELS / b
+            cx = _num(intr, "centerPointU") / QCA_SUBPIXELS / b - left / b
+            cy = _num(intr, "centerPointV") / QCA_SUBPIXELS / b - top / b
+            skew = _num(intr, "skew", 0.0) / QCA_SUBPIXELS / b
+            k1 = _num(intr, "radialDistortion1", 0.0)
+            k2 = _num(intr, "radialDistortion2", 0.0)
+            k3 = _num(intr, "radialDistortion3", 0.0)
+            p1 = _num(intr, "tangentalDistortion1", 0.0)
+            p2 = _num(intr, "tangentalDistortion2", 0.0)
+            r = [_num(tr, f"r{a}{c}") for a in (1, 2, 3) for c in (1, 2, 3)]
+            centre_m = np.array([_num(tr, k) for k in ("x", "y", "z")]) / 1000.0
             if not (np.all(np.isfinite(r)) and np.all(np.isfinite(centre_m))):
                 raise ValueError("<transform> values must be finite")
             if not (np.isfinite(w) and np.isfinite(h)):  # (round() raised out of the loader)
@@ -293,6 +293,20 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
     if not cams:
         raise ConfigError(f"{p}: no <camera> in Qualisys calibration")
     return cams
+
+
+def _num(el: ET.Element, key: str, default: float | None = None) -> float:
+    """Attribute ``key`` of a .qca.txt element as a number; ``default`` when it is absent (a
+    ValueError naming the element and the attribute without one, or when it is no number)."""
+    v = el.get(key)
+    if v is None:
+        if default is None:
+            raise ValueError(f"<{el.tag}> has no {key}")
+        return float(default)
+    try:
+        return float(v)
+    except ValueError:
+        raise ValueError(f"<{el.tag}> {key}={v!r} is not a number") from None
 
 
 # Rotation taking a z-up world (Qualisys, Pose2Sim) to mocapd's y-up world: (x, y, z) -> (x, z, -y).

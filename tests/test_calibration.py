@@ -315,6 +315,26 @@ def test_import_qca_binning_and_bad_focal(tmp_path):
         import_qca(p)
 
 
+@pytest.mark.parametrize("attr,value,match", [
+    ("focalLengthU", None, "<intrinsic> has no focalLengthU"),
+    ("centerPointV", "abc", "<intrinsic> centerPointV='abc' is not a number"),
+    ("r23", None, "<transform> has no r23"),
+])
+def test_a_qca_value_missing_or_not_a_number_is_named(tmp_path, attr, value, match):
+    """A .qca.txt camera without focalLengthU said "float() argument must be a string or a real
+    number, not 'NoneType'": which of its thirty values was missing, it did not say."""
+    import re as _re
+
+    cams = [c.transform_world(Z_UP_TO_Y_UP.T) for c in ring_rig(2, size=(1088, 1920))]
+    text = _qca_xml(cams)
+    pat = _re.compile(rf' {attr}="[^"]*"')
+    text = pat.sub("" if value is None else f' {attr}="{value}"', text, count=1)
+    p = tmp_path / "rig.qca.txt"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=_re.escape(f"camera 'cam01': missing or bad value: {match}")):
+        import_qca(p)
+
+
 def test_a_non_finite_image_size_is_refused_naming_the_camera(tmp_path):
     """size = [inf, inf] in a TOML, an inf or NaN <fov_video> extent in a Qualisys file: round()
     raised OverflowError / ValueError out of the loader (a traceback from `mocapd keypoints
