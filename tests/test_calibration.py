@@ -315,6 +315,26 @@ def test_import_qca_binning_and_bad_focal(tmp_path):
         import_qca(p)
 
 
+@pytest.mark.parametrize("attr,value,match", [
+    ("focalLengthU", None, "<intrinsic> has no focalLengthU"),
+    ("centerPointV", "abc", "<intrinsic> centerPointV='abc' is not a number"),
+    ("r23", None, "<transform> has no r23"),
+])
+def test_a_qca_value_missing_or_not_a_number_is_named(tmp_path, attr, value, match):
+    """A .qca.txt camera without focalLengthU said "float() argument must be a string or a real
+    number, not 'NoneType'": which of its thirty values was missing, it did not say."""
+    import re as _re
+
+    cams = [c.transform_world(Z_UP_TO_Y_UP.T) for c in ring_rig(2, size=(1088, 1920))]
+    text = _qca_xml(cams)
+    pat = _re.compile(rf' {attr}="[^"]*"')
+    text = pat.sub("" if value is None else f' {attr}="{value}"', text, count=1)
+    p = tmp_path / "rig.qca.txt"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=_re.escape(f"camera 'cam01': missing or bad value: {match}")):
+        import_qca(p)
+
+
 def test_a_non_finite_image_size_is_refused_naming_the_camera(tmp_path):
     """size = [inf, inf] in a TOML, an inf or NaN <fov_video> extent in a Qualisys file: round()
     raised OverflowError / ValueError out of the loader (a traceback from `mocapd keypoints
@@ -784,3 +804,20 @@ def test_a_size_that_is_not_width_and_height_is_refused_naming_the_camera(tmp_pa
         with pytest.raises(ConfigError, match=r"s\.toml: \[cam_0\]: camera 'cam01': size must be "
                                               r"\[width, height\] in pixels, got "):
             load_calibration(p)
+
+
+def test_a_rig_kilometres_wide_is_said_to_be_in_millimetres_perhaps(tmp_path, caplog):
+    """translation written in millimetres (the TOML's is metres): the demo's rig came out
+    cameras 2.9-6.7 km apart without a word, and its replay triangulated a person 1.6 km tall
+    (NaN fits, tracking 30 %). Loading it warns, naming the file, the widest pair and the
+    likely cause; a rig of a few metres says nothing."""
+    cams = ring_rig(3)
+    save_calibration({c.name: c for c in cams}, tmp_path / "m.toml")
+    save_calibration({c.name: c.with_pose(c.R, c.t * 1000) for c in cams}, tmp_path / "mm.toml")
+    with caplog.at_level("WARNING"):
+        load_calibration(tmp_path / "m.toml")
+    assert not caplog.records
+    with caplog.at_level("WARNING"):
+        load_calibration(tmp_path / "mm.toml")
+    msg = " ".join(r.getMessage() for r in caplog.records)
+    assert "mm.toml" in msg and "millimetres" in msg and "5196 m" in msg and "cam01" in msg, msg
