@@ -193,19 +193,23 @@ class BodyModel:
 
     def _validate(self) -> None:
         V = self.n_vertices
+        # (each with the shape it must have: "weights (6890, 23)" alone did not say which axis)
         checks = [
-            (self.v_template.shape == (V, 3), f"v_template {self.v_template.shape}"),
-            (self.shapedirs.shape[:2] == (V, 3), f"shapedirs {self.shapedirs.shape}"),
-            (self.J_regressor.shape == (N_JOINTS, V), f"J_regressor {self.J_regressor.shape}"),
-            (self.weights.shape == (V, N_JOINTS), f"weights {self.weights.shape}"),
-            (self.parents.shape == (N_JOINTS,), f"parents {self.parents.shape}"),
-            (self.faces.ndim == 2 and self.faces.shape[1] == 3, f"faces {self.faces.shape}"),
-            (self.kp_regressor.shape == (N_KP, V), f"kp_regressor {self.kp_regressor.shape}"),
+            (self.v_template.shape == (V, 3), f"v_template {self.v_template.shape}, must be (V, 3)"),
+            (self.shapedirs.shape[:2] == (V, 3), f"shapedirs {self.shapedirs.shape}, must be ({V}, 3, B)"),
+            (self.J_regressor.shape == (N_JOINTS, V),
+             f"J_regressor {self.J_regressor.shape}, must be ({N_JOINTS}, {V})"),
+            (self.weights.shape == (V, N_JOINTS), f"weights {self.weights.shape}, must be ({V}, {N_JOINTS})"),
+            (self.parents.shape == (N_JOINTS,), f"parents {self.parents.shape}, must be ({N_JOINTS},)"),
+            (self.faces.ndim == 2 and self.faces.shape[1] == 3, f"faces {self.faces.shape}, must be (F, 3)"),
+            (self.kp_regressor.shape == (N_KP, V),
+             f"kp_regressor {self.kp_regressor.shape}, must be ({N_KP}, {V})"),
             (
                 self.posedirs is None or self.posedirs.shape == (V, 3, _N_POSE_FEAT),
-                "posedirs " + str(None if self.posedirs is None else self.posedirs.shape),
+                "posedirs " + str(None if self.posedirs is None else self.posedirs.shape)
+                + f", must be ({V}, 3, {_N_POSE_FEAT})",
             ),
-        ]
+        ]  # fmt: skip
         bad = [msg for ok, msg in checks if not ok]
         if bad:
             raise ModelError(f"body model {self.name!r}: bad array shapes: {', '.join(bad)}")
@@ -654,7 +658,9 @@ def _load_file(path: Path, head: bytes) -> BodyModel:
     import zipfile
     import zlib
 
-    if path.suffix.lower() == ".pkl" or head[:1] == b"\x80":  # a pickle (protocol 2+), any name
+    # what the file holds decides, its name only for a pickle of protocol 0/1 (no magic bytes):
+    # an npz saved as .pkl is still read as the npz it is
+    if head[:1] == b"\x80" or (path.suffix.lower() == ".pkl" and head != b"PK\x03\x04"):
         from mocapd.fitting.smpl_io import load_smpl_pkl
 
         return load_smpl_pkl(path)

@@ -253,6 +253,11 @@ def read_smpl_pkl(path) -> dict:
         raw = _RestrictedUnpickler(io.BytesIO(data)).load()
     except (pickle.UnpicklingError, EOFError, AttributeError, ValueError, TypeError,
             LookupError) as e:  # (LookupError: _codecs.encode with an unknown codec's name)
+        if data[:1] != b"\x80":  # no binary pickle's magic: pickle's own word ("could not find
+            # MARK") did not say the file is text (an HTML page the download gave) or another format
+            what = (f"the file starts with {data[:16]!r}: text or another format? SMPL's .pkl "
+                    "files are binary pickles") if data else "the file is empty"  # fmt: skip
+            raise ModelError(f"{path}: not a readable SMPL pickle ({e}; {what})") from e
         raise ModelError(f"{path}: not a readable SMPL pickle ({e})") from e
     if not isinstance(raw, dict):
         raise ModelError(f"{path}: expected a dict of SMPL arrays, got {type(raw).__name__}")

@@ -561,3 +561,41 @@ def test_an_amass_output_says_the_fitted_models_gender_unless_its_own_is_set(tmp
         pipe.stop(3)
     with np.load(tmp_path / "take.npz") as z:
         assert str(z["gender"]) == want and len(z["poses"]) == 5
+
+
+def test_an_npz_named_pkl_is_read_as_the_npz_it_is(tmp_path, smpl_arrays):
+    """What a file holds decides how it is read: an SMPL npz saved as ``.pkl`` went to the
+    pickle reader on its suffix ('not a readable SMPL pickle (A load persistent id instruction
+    was encountered, ...)'), though its first bytes say zip."""
+    np.savez(tmp_path / "SMPL_NEUTRAL.npz", **smpl_arrays)
+    path = tmp_path / "SMPL_NEUTRAL.pkl"
+    os.replace(tmp_path / "SMPL_NEUTRAL.npz", path)
+    m = load_body_model(path)
+    assert m.n_vertices == V and m.gender == "neutral" and m.posedirs is not None
+
+
+def test_a_text_file_named_pkl_is_said_to_be_no_pickle(tmp_path):
+    """A text file named .pkl (a README saved under the model's name, an HTML login page the
+    download gave): pickle's own 'could not find MARK' was all the message said."""
+    path = tmp_path / "basicModel_neutral_lbs_10_207_0_v1.0.0.pkl"
+    path.write_text("<!DOCTYPE html><html>please log in</html>\n")
+    with pytest.raises(ModelError, match=r"lbs_10_207_0_v1\.0\.0\.pkl: not a readable SMPL pickle "
+                                         r"\(.*starts with b'<!DOCTYPE html><'.*text"):
+        load_body_model(path)
+    path.write_bytes(b"")  # (a download cut off before its first byte)
+    with pytest.raises(ModelError, match=r"\.pkl: not a readable SMPL pickle \(.*the file is empty"):
+        load_body_model(path)
+
+
+@pytest.mark.parametrize("key,bad,want", [
+    ("weights", lambda a: a[:, :23], r"weights \(6890, 23\), must be \(6890, 24\)"),
+    ("weights", lambda a: a.T, r"weights \(24, 6890\), must be \(6890, 24\)"),
+    ("posedirs", lambda a: a[:, :, :200], r"posedirs \(6890, 3, 200\), must be \(6890, 3, 207\)"),
+])  # fmt: skip
+def test_a_wrong_shape_names_the_shape_it_must_have(tmp_path, smpl_arrays, key, bad, want):
+    """'bad array shapes: weights (6890, 23)' named the array and its shape but not the shape
+    a body model needs, so a user could not tell which axis was wrong."""
+    path = tmp_path / f"bad_{key}.npz"
+    np.savez(path, **{**smpl_arrays, key: bad(smpl_arrays[key])})
+    with pytest.raises(ModelError, match=rf"bad_{key}\.npz: .*{want}"):
+        load_body_model(path)
