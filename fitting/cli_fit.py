@@ -21,7 +21,8 @@ neighbours (:func:`fit_sequence`; ``--no-smooth``: the forward, causal pass only
 missing keypoint is one with ``conf = 0``: its kp3d / kp2d may be anything, NaN included (as
 ``mocapd keypoints`` writes frames without a person). NaN or inf anywhere else (where
 conf > 0, in conf or K, or anywhere when there is no conf) is refused, naming the array
-and the first bad frame; so is a kp3d without frames. Only these arrays are read from IN (a
+and the first bad frame; so is a kp3d without frames, and an array that does not hold
+numbers (booleans only in conf: a mask). Only these arrays are read from IN (a
 member holding Python objects is never unpickled: refused when it is one of them). OUT's
 folder must exist and be writable (checked before fitting); a name not ending in ``.npz``
 gets ``.npz`` appended, and the path written is printed; an existing file there that is not
@@ -181,8 +182,9 @@ def _member(z, name: str, path: Path) -> np.ndarray:
 
 
 def _numbers(a: np.ndarray, name: str, path: Path) -> np.ndarray:
-    """``a`` as float64, or MocapError naming the array (strings, complex, ...)."""
-    if a.dtype.kind not in "biuf":
+    """``a`` as float64, or MocapError naming the array (strings, complex, ...; booleans
+    except in conf, a mask: a boolean kp3d was fitted as 0 / 1 metres)."""
+    if a.dtype.kind not in ("biuf" if name == "conf" else "iuf"):
         raise MocapError(f"{path}: {name} must hold numbers, got dtype {a.dtype}")
     return np.asarray(a, dtype=np.float64)
 

@@ -669,3 +669,21 @@ def test_the_per_frame_time_counts_the_fitting_only(tmp_path, body_file, capsys,
     assert ms < 100, line
     startup = re.search(r"start-up ([\d.]+) s", line)
     assert len(calls) == 3 and startup and float(startup.group(1)) >= 0.9, line
+
+
+def test_boolean_coordinates_are_refused_a_boolean_conf_is_a_mask(tmp_path, body_file, capsys):
+    """A kp3d of booleans (a mask saved under the wrong name) was fitted as 0 / 1 metres: a
+    body fitted to nothing, said as a fit of 0.4 m mean error, no warning. Coordinates (kp3d,
+    kp2d, K, dist) must be numbers; conf may be a boolean mask (True = seen)."""
+    _, _, _, kp = _seq(4)
+    out = tmp_path / "o.npz"
+    np.savez(tmp_path / "b.npz", kp3d=kp > 0)
+    assert _fit(tmp_path / "b.npz", out, body_file) == 2
+    _one_error_line(capsys, "b.npz", "kp3d must hold numbers, got dtype bool")
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    np.savez(tmp_path / "b2.npz", kp3d=kp, kp2d=np.ones((4, 26, 2), bool), K=K)
+    assert _fit(tmp_path / "b2.npz", out, body_file) == 2
+    _one_error_line(capsys, "b2.npz", "kp2d must hold numbers, got dtype bool")
+    assert not out.exists()
+    np.savez(tmp_path / "m.npz", kp3d=kp, conf=np.ones((4, 26), bool))
+    assert _fit(tmp_path / "m.npz", out, body_file) == 0 and out.exists()
