@@ -229,8 +229,11 @@ class BodyModel:
             a = getattr(self, nm)
             if a is not None and not np.all(np.isfinite(a)):
                 raise ModelError(f"body model {self.name!r}: {nm} has NaN/inf")
-        if np.any(self.weights.sum(1) <= 0):
-            raise ModelError(f"body model {self.name!r}: a vertex has no skin weight")
+        if np.any(nil := self.weights.sum(1) <= 0):  # (the vertices named: which row to look at)
+            ids = np.flatnonzero(nil)
+            raise ModelError(f"body model {self.name!r}: {ids.size} vertices have no skin weight (their "
+                             f"weights rows sum to 0 or less: vertex {', '.join(map(str, ids[:5]))}"
+                             f"{', ...' if ids.size > 5 else ''})")  # fmt: skip
 
     def _build_pairs(self) -> KeypointPairs:
         K, W = self.kp_regressor, self.weights

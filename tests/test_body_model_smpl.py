@@ -599,3 +599,14 @@ def test_a_wrong_shape_names_the_shape_it_must_have(tmp_path, smpl_arrays, key, 
     np.savez(path, **{**smpl_arrays, key: bad(smpl_arrays[key])})
     with pytest.raises(ModelError, match=rf"bad_{key}\.npz: .*{want}"):
         load_body_model(path)
+
+
+def test_vertices_without_skin_weight_are_named(tmp_path, smpl_arrays):
+    """'a vertex has no skin weight' said neither which vertex nor how many."""
+    w = smpl_arrays["weights"].copy()
+    w[[5, 332]] = 0.0
+    path = tmp_path / "w0.npz"
+    np.savez(path, **{**smpl_arrays, "weights": w})
+    with pytest.raises(ModelError, match=r"w0\.npz: .*2 vertices have no skin weight \(their weights rows "
+                                         r"sum to 0 or less: vertex 5, 332\)"):
+        load_body_model(path)
