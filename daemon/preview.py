@@ -10,7 +10,8 @@ its keypoints) and ``publish_pose`` only store the latest value and wake the
 server's own threads (O(1), no encoding on the caller). JPEG encoding runs on the preview's encoder thread at
 ``jpeg_fps``; poses go out at full rate. Every client has its own latest-value
 slot per stream, so a slow client only ever misses stale values and never
-holds another back.
+holds another back; a ping follows every message and at most ``IN_FLIGHT`` of them go
+unanswered, so what waits in the network buffers for a slow page stays a few messages.
 
 Messages (JSON text frames), server → page:
 - ``{"type": "hello", "parents": [...24], "bones": [[a, b], ...], "estop": bool}``
@@ -53,6 +54,11 @@ STATIC = Path(__file__).resolve().parent / "static"
 MATCH_WAIT_S = 1.0  # a view waits at most this long for its pose, then goes out with the newest
 CLOSE_TIMEOUT_S = 1.0  # a page's closing handshake (a stalled one is dropped after it)
 MATCH_TOL_NS = 8_000_000  # a pose within 8 ms of a frame's capture time was fitted from it (< 1/2 frame at 60 fps)
+# Messages a page's WebSocket may not have acknowledged yet (a ping follows each message; the
+# browser answers it once it has taken the frames before it off the socket). The latest-value
+# slots alone did not bound what waited in the kernel buffers between here and a slow page:
+# a page that read 3 messages a second showed frames 27 s old after 30 s.
+IN_FLIGHT = 4
 
 
 def _own_addresses() -> list[str]:
@@ -329,14 +335,27 @@ class PreviewServer:
             self.stats["clients"] = len(self._clients)
 
     async def _sender(self, client: _Client) -> None:
+        """Send the client's slots, at most IN_FLIGHT messages ahead of its pongs: a page that
+        reads slowly gets the newest values once it has read the ones on their way, never a
+        backlog as deep as the network buffers."""
+        unacked: deque = deque()  # pong futures of the pings sent after each message
         try:
             while True:
                 await client.event.wait()
                 client.event.clear()
-                slots, client.slots = client.slots, {}
-                for msg in slots.values():
+                while client.slots:
+                    while unacked and unacked[0].done():
+                        unacked.popleft()
+                    if len(unacked) >= IN_FLIGHT:  # wait for the page's library to catch up
+                        client.sending = True
+                        await unacked.popleft()  # a pong acknowledges its ping and all earlier ones
+                        client.sending = False
+                        continue  # the slots may hold newer values by now
+                    key = next(iter(client.slots))  # taken after the wait: the newest value goes out
+                    msg = client.slots.pop(key)
                     client.sending = True
                     await client.ws.send(msg)
+                    unacked.append(await client.ws.ping())
                     client.sending = False
         except Exception:  # noqa: BLE001 - connection closed
             return

@@ -482,3 +482,62 @@ def test_a_page_gone_before_its_hello_does_not_stay_a_client():
     s = PreviewServer(port=0)
     asyncio.run(s._handler(GoneWs()))  # a broken page connection ends only that page
     assert not s._clients and s.stats["clients"] == 0
+
+
+def test_a_page_that_stalls_gets_few_stale_values_then_the_newest():
+    """A page that stops reading (a busy tab, a slow Wi-Fi or SSH link) and reads again gets a
+    few stale poses, then the newest, as the docs say ("a slow page only misses stale values"):
+    the feed was bounded only by the latest-value slots, so every pose the kernel buffers and
+    the page's library could hold went out to it (all 300 below, ~2 KB each; live, a page
+    reading 3 messages a second showed frames 27 s old after 30 s). A fast page beside it gets
+    every pose."""
+    import threading
+
+    s = PreviewServer(port=0, jpeg_fps=30).start()
+    url = f"ws://127.0.0.1:{s.port}/ws"
+    got: list[int] = []
+    stop = threading.Event()
+
+    def read_fast(ws):
+        while not stop.is_set():
+            try:
+                m = json.loads(ws.recv(timeout=0.2))
+            except TimeoutError:
+                continue
+            except Exception:  # noqa: BLE001 - closed
+                return
+            if m["type"] == "pose":
+                got.append(m["seq"])
+
+    try:
+        with connect(url) as slow, connect(url) as fast:
+            recv_type(slow, "hello")
+            recv_type(fast, "hello")
+            deadline = time.monotonic() + 5
+            while s.stats["clients"] < 2 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            th = threading.Thread(target=read_fast, args=(fast,), daemon=True)
+            th.start()
+            s.publish_pose(pose(seq=0))
+            assert recv_type(slow, "pose")["seq"] == 0
+            last = 300
+            for i in range(1, last + 1):  # ~3 s at 100 Hz; the slow page does not read
+                s.publish_pose(pose(seq=i))
+                time.sleep(0.01)
+            deadline = time.monotonic() + 5
+            while not (got and got[-1] == last) and time.monotonic() < deadline:
+                time.sleep(0.01)
+            assert got and got[-1] == last
+            time.sleep(0.3)  # let every buffer that will fill, fill
+            stale = []
+            while (seq := recv_type(slow, "pose", timeout=2)["seq"]) != last:
+                stale.append(seq)
+            s.publish_pose(pose(seq=last + 1))
+            assert recv_type(slow, "pose", timeout=2)["seq"] == last + 1  # then fresh ones
+            stop.set()
+            th.join(2)
+    finally:
+        stop.set()
+        s.stop(timeout=2)
+    assert len(stale) <= 25, f"{len(stale)} stale poses after the stall (first seq {stale[0]})"
+    assert len(got) >= 0.97 * (last + 1), f"the fast page got {len(got)} of {last + 1} poses"
