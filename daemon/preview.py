@@ -315,7 +315,7 @@ class PreviewServer:
             async for raw in ws:
                 try:
                     msg = json.loads(raw)
-                except (ValueError, TypeError):
+                except (ValueError, TypeError, RecursionError):  # (brackets nested too deep)
                     continue
                 if isinstance(msg, dict) and msg.get("type") == "estop":
                     log.warning("e-stop pressed on the preview page")

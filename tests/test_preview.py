@@ -541,3 +541,18 @@ def test_a_page_that_stalls_gets_few_stale_values_then_the_newest():
         s.stop(timeout=2)
     assert len(stale) <= 25, f"{len(stale)} stale poses after the stall (first seq {stale[0]})"
     assert len(got) >= 0.97 * (last + 1), f"the fast page got {len(got)} of {last + 1} poses"
+
+
+def test_garbage_from_a_page_is_ignored_and_the_button_still_works(server):
+    """What a page sends that is no e-stop is dropped, whatever it is: a message nested deeper
+    than the JSON parser's recursion limit (60 KB of brackets, under the feed's 64 KiB limit)
+    raised RecursionError, which ended that page's connection instead."""
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
+        recv_type(ws, "hello")
+        for junk in ("not json", b"\x00\xff", "[" * 30000 + "]" * 30000, '{"type": 5}', "[1, 2]"):
+            ws.send(junk)
+        server.publish_pose(pose(seq=3))
+        assert recv_type(ws, "pose")["seq"] == 3  # still served
+        ws.send(json.dumps({"type": "estop"}))
+        assert recv_type(ws, "estop")["latched"] is True
+    assert len(server.pressed) == 1
