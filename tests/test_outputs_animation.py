@@ -819,6 +819,25 @@ def test_websocket_stops_promptly_with_clients_connected():
         assert time.monotonic() - t0 < 1.5 and not s.stats()["running"]
 
 
+def test_websocket_clients_are_told_the_server_is_going_away_at_stop():
+    """A stop (the daemon's SIGTERM, and every SIGHUP reload, which builds the sink anew)
+    closes each client with 1001 "going away", as the preview's feed does, so a client that
+    reconnects on anything but a normal closure reconnects: it got 1000 (normal closure,
+    "done"), as if the stream had ended for good."""
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    s = ws_sink()
+    with connect(f"ws://127.0.0.1:{s.port}/") as ws:
+        ws.recv(timeout=2)
+        assert wait_for(lambda: s.stats()["clients"] == 1)
+        s.stop(2.0)
+        with pytest.raises(ConnectionClosed) as e:
+            while True:
+                ws.recv(timeout=2)
+        assert e.value.rcvd is not None and e.value.rcvd.code == 1001, e.value
+
+
 def test_vmc_camera_frame_poses_are_turned_y_up():
     from mocapd.drivers.outputs.vmc import vmc_bones
 

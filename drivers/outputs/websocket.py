@@ -184,6 +184,10 @@ class WebSocketSink(EventSink):
                     unacked.append(await ws.ping())
                     c.blocked = False
                     c.sent += 1
+            # the sink stops (the daemon's stop, a reload): "going away", as the server's own
+            # close says it, not the normal closure (1000) a handler's return sends, which tells
+            # a client the stream has ended for good
+            await ws.close(1001, "mocapd output stopping")
         except Exception as e:  # ConnectionClosed and friends: this client is gone, the others go on
             log.debug("websocket client left: %s", e)
         finally:
