@@ -372,13 +372,18 @@ def test_websocket_schema_and_token():
             m = json.loads(ws.recv(timeout=2))
         with connect(f"ws://127.0.0.1:{s.port}/", additional_headers={"Authorization": "Bearer s3cret"}) as ws:
             assert json.loads(ws.recv(timeout=2))["type"] == "hello"
+        # (the scheme is case-insensitive in HTTP: "bearer" was refused)
+        with connect(f"ws://127.0.0.1:{s.port}/", additional_headers={"Authorization": "bearer s3cret"}) as ws:
+            assert json.loads(ws.recv(timeout=2))["type"] == "hello"
+        with pytest.raises(InvalidStatus):  # (another scheme with the token is not a bearer token)
+            connect(f"ws://127.0.0.1:{s.port}/", additional_headers={"Authorization": "Basic s3cret"}).close()
     finally:
         s.stop(1.0)
     assert m["type"] == "pose" and m["seq"] == 7 and m["timestamp_ns"] == 42 and m["tracking"] == "reacquired"
     np.testing.assert_allclose(m["pose"]["pose_aa"], aa, atol=1e-6)
     assert np.array(m["joints"]).shape == (24, 3) and np.array(m["keypoints"]).shape == (26, 3)
     assert len(m["pose"]["betas"]) == 10 and m["pose"]["scale"] == 1.0
-    assert s.stats()["rejected"] == 2
+    assert s.stats()["rejected"] == 3
     assert s.host == "127.0.0.1"
 
 

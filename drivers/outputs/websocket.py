@@ -128,7 +128,8 @@ class WebSocketSink(EventSink):
             return True
         q = parse_qs(urlsplit(request.path).query).get("token", [""])[0]
         auth = request.headers.get("Authorization", "")
-        bearer = auth[7:] if auth.startswith("Bearer ") else ""
+        scheme, _, cred = auth.strip().partition(" ")
+        bearer = cred.strip() if scheme.lower() == "bearer" else ""  # (the scheme is case-insensitive)
         return any(hmac.compare_digest(x.encode(), self.token.encode()) for x in (q, bearer) if x)
 
     async def _serve(self, ready: threading.Event, err: list) -> None:
