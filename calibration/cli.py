@@ -15,6 +15,7 @@ import json
 import logging
 import math
 import re
+import sys
 import tomllib
 from collections.abc import Callable
 from pathlib import Path
@@ -121,6 +122,9 @@ MAX_BOARD_PIXELS = 2**29
 #: what a board image ``calibrate board`` wrote carries (:func:`~mocapd.daemon.writable.mark_image`):
 #: an existing --out is replaced only when it is one of those
 BOARD_IMAGE_MARK = "mocapd calibrate board"
+#: `calibrate extrinsics` warns above this RMS reprojection error (px): views of different moments
+#: of a moving board (cameras without hardware sync) solve to tens of px; a good rig is ~0.2-1
+EXTRINSICS_WARN_PX = 3.0
 
 
 def _board_png(args) -> int:
@@ -335,6 +339,13 @@ def _extrinsics(args) -> int:
     _save(cams, out, {"adjusted": True, "error": round(res.rms_px, 4),
                                  "world": "board at frame " + str(res.reference_frame)})
     print(res.summary())
+    if res.rms_px > EXTRINSICS_WARN_PX:  # (it wrote an 83 px rig from views of different moments, without a word)
+        worst = sorted(res.per_camera_rms.items(), key=lambda kv: -kv[1])
+        print(f"warning: the board's corners reproject to {res.rms_px:.1f} px RMS (worst: "
+              + ", ".join(f"{n} {v:.1f} px" for n, v in worst[:3])
+              + f"; a good rig is under {EXTRINSICS_WARN_PX:g}): are the cameras' i-th images of one moment? "
+              "Cameras without hardware sync must see the board held still, or each frame pairing checked; "
+              "the file was written, but check it before triangulating with it", file=sys.stderr)
     if others:
         log.warning("left out %s (not given with --camera, so not in the board's world frame)", ", ".join(others))
     print(f"wrote {out} ({len(cams)} cameras" + (f"; left out {', '.join(others)})" if others else ")"))

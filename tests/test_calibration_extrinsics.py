@@ -242,3 +242,25 @@ def test_cli_extrinsics_names_a_camera_that_never_saw_the_board(tmp_path, capsys
     assert "--camera c2" in err and "board" in err and str(tmp_path / "c2") in err
     assert "c0" not in err.split("error:")[-1]
     assert not out.exists()
+
+
+def test_cli_extrinsics_warns_when_the_cameras_views_are_not_of_one_moment(tmp_path, capsys):
+    """Views of different moments (cameras without hardware sync, a board that moved; here c1's
+    images paired one pose off) solve to a rig tens of px off: it was written without a word.
+    Now a warning gives the RMS and the worst cameras; the synchronised rig says nothing."""
+    from mocapd.daemon.cli import main
+
+    cams, args, intr = rendered_rig(tmp_path, "charuco", (6, 4))
+    out = tmp_path / "rig.toml"
+    base = ["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", "charuco", "--corners", "6x4",
+            "--square-mm", "50", "--no-progress"]
+    assert main([*base, "--out", str(out)]) == 0
+    assert "reproject" not in capsys.readouterr().err
+    files = sorted((tmp_path / "c1").iterdir())
+    for f in files:  # (c1's pose f shown as its pose f + 1)
+        f.rename(f.with_name("tmp_" + f.name))
+    for i, f in enumerate(files):
+        (tmp_path / "c1" / ("tmp_" + f.name)).rename(files[(i + 1) % len(files)])
+    assert main([*base, "--out", str(tmp_path / "moved.toml")]) == 0
+    err = capsys.readouterr().err
+    assert "warning: the board's corners reproject to" in err and "of one moment" in err and "c1" in err, err
