@@ -469,7 +469,12 @@ def main(args) -> int:
     # (the body model's gender, as replay's POSES.npz has it: "neutral" where the model does not say)
     _save(out_path, {**out, "gender": np.array(getattr(body, "gender", None) or "neutral", dtype="<U16")})
     lost = int(np.count_nonzero(out["tracking"] == "lost"))
-    err_txt = f"mean keypoint error {1e3 * mean_err:.1f} mm" if lost < T else "no keypoint error (no frame fitted)"
+    ok = out["tracking"] != "lost"
+    s = float(np.median(out["scale"][ok])) if ok.any() else 1.0
+    mm = 300 <= s <= 3000  # (kp3d in millimetres: its error is in them, not in metres x 1000)
+    err_txt = ("no keypoint error (no frame fitted)" if lost == T else
+               f"mean keypoint error {mean_err:.1f} in kp3d's units (millimetres, as it looks)" if mm else
+               f"mean keypoint error {1e3 * mean_err:.1f} mm")
     # (the path written stays the line's end, where the README and scripts find it)
     start_txt = (f"start-up {startup:.2f} s apart (the fitting kernels loaded or compiled, the passes' "
                  "fitters built); " if startup >= 0.1 else "")  # fmt: skip
@@ -489,10 +494,8 @@ def main(args) -> int:
         if lost > few:  # (they had been reported as frames with too few keypoints)
             print(f"warning: {lost - few} of {T} frames could not be fitted (the fit was not finite: "
                   f"keypoints out of any body's range?) and {how} (tracking = 'lost')", file=sys.stderr)
-    ok = out["tracking"] != "lost"
     if ok.any():
-        s = float(np.median(out["scale"][ok]))
         if not 0.3 <= s <= 3.0:
-            unit = " (kp3d looks like millimetres: divide by 1000)" if 300 <= s <= 3000 else ""
+            unit = " (kp3d looks like millimetres: divide by 1000)" if mm else ""
             print(f"warning: the fitted body scale is {s:.3g}: kp3d must be metres{unit}", file=sys.stderr)
     return 0

@@ -153,6 +153,9 @@ def test_lost_frames_and_wrong_units_are_reported(tmp_path, body_file, capsys):
     assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file)]) == 0
     cap = capsys.readouterr()
     assert "kp3d must be metres (kp3d looks like millimetres" in cap.err and "frames had" not in cap.err
+    # (its error in kp3d's own units: it said "mean keypoint error 8110.9 mm" for 8.1 mm)
+    err = float(cap.out.split("mean keypoint error ")[1].split()[0])
+    assert "in kp3d's units (millimetres" in cap.out and err < 100, cap.out
     assert np.load(out)["scale"][0] == pytest.approx(1000.0, rel=0.05)  # fitted all the same
     np.savez(inp, kp3d=kp, conf=np.zeros((6, 26)))
     assert main(["fit", str(inp), "--out", str(out), "--body", str(body_file)]) == 0
