@@ -6,6 +6,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from mocapd.daemon.control import METRICS_URL_NAME
+
 
 def add_arguments(p) -> None:
     p.add_argument("--config", "-c", metavar="FILE", default=None,
@@ -31,6 +33,21 @@ def _written_endpoint(path, default: tuple[str, int]) -> tuple[str, int]:
     return host, port if ok else default[1]
 
 
+def _noted_url() -> str | None:
+    """The metrics address a running daemon noted beside its control socket (the folders a
+    client looks in, as `mocapd estop` does), or None."""
+    from mocapd.daemon.control import client_socket_paths
+
+    for sock in client_socket_paths():
+        try:
+            url = (sock.parent / METRICS_URL_NAME).read_text(encoding="utf-8").strip()
+        except (OSError, UnicodeDecodeError):
+            continue
+        if url.startswith("http://"):
+            return url
+    return None
+
+
 def main(args) -> int:
     from mocapd.daemon.config import load_config
     from mocapd.daemon.errors import ConfigError, MocapError, format_problem
@@ -51,6 +68,13 @@ def main(args) -> int:
             print(f"mocapd status: {args.config} is not valid ({first}); reading the daemon at its [metrics] "
                   f"{endpoint[0]}:{endpoint[1]} as written", file=sys.stderr)
     url = args.url
+    if url is None and endpoint[1] == 0:  # any free port: the daemon notes where it listens
+        url = _noted_url()
+        if url is None:
+            print("mocapd status: the config's [metrics] port is 0 (any free port) and no running daemon here "
+                  f"noted its address ({METRICS_URL_NAME} beside its control socket): give --url URL "
+                  "(the daemon's log says \"metrics on URL\")", file=sys.stderr)
+            return 2
     if url is None:
         url = f"http://{endpoint[0]}:{endpoint[1]}/metrics"
     rc = 0

@@ -55,6 +55,9 @@ from mocapd.daemon.errors import DeviceNotAvailable, MocapError
 
 log = logging.getLogger(__name__)
 SOCKET_NAME = "control.sock"
+# the daemon's metrics address as it listens (`[metrics] port = 0`: any free port), beside its
+# socket, for `mocapd status`
+METRICS_URL_NAME = "metrics.url"
 # held (flock) by the daemon that serves the socket beside it, for its whole life; holds its pid
 LOCK_NAME = "control.lock"
 # how long a reply waits for the main loop to apply an e-stop or a clear (the client waits 2 s)

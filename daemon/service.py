@@ -44,6 +44,7 @@ from pathlib import Path
 
 from mocapd.daemon import logsetup
 from mocapd.daemon.config import Config, load_config
+from mocapd.daemon.control import METRICS_URL_NAME
 from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.daemon.notify import Notifier
 from mocapd.daemon.pipeline import Components, Pipeline, default_components
@@ -452,6 +453,24 @@ class Service:
             return
         self._endpoint_up("metrics", self.metrics_server.url)
 
+    def _metrics_url_file(self) -> Path | None:
+        """Where this daemon says its metrics address: beside its control socket (its runtime
+        folder, which it owns), None without one."""
+        return Path(self.control.path).parent / METRICS_URL_NAME if self.control is not None else None
+
+    def _note_metrics_url(self, url: str) -> None:
+        """The metrics address as it listens, for `mocapd status` (a `[metrics] port = 0`, which
+        the port-taken error suggests, is known only here)."""
+        path = self._metrics_url_file()
+        if path is None:
+            return
+        try:
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text(url + "\n", encoding="utf-8")
+            os.replace(tmp, path)
+        except OSError as e:  # (status then needs --url: said when it cannot find the daemon)
+            log.debug("cannot note the metrics address in %s: %s", path, e)
+
     def _endpoint_failed(self, section: str, host: str, port: int, e: OSError, source) -> None:
         """An endpoint that cannot listen: reported (the first time in full: the address, the
         config key, what runs on) and tried again later (:meth:`_retry_endpoints`). Not fatal: the
@@ -480,6 +499,8 @@ class Service:
                   ENDPOINT_RETRY_MIN_S, ENDPOINT_RETRY_MAX_S, page)
 
     def _endpoint_up(self, section: str, url: str) -> None:
+        if section == "metrics":
+            self._note_metrics_url(url)
         down = self.endpoints_down.pop(section, None)
         if down is None:
             log.info("%s on %s", section, url)
@@ -713,6 +734,12 @@ class Service:
             self._stop_preview(0.0)   # (its two 3 s joins came after the budget: 5 s took 5.7 s)
         ok = self._teardown_pipeline(force=self.force_exit)
         if self.metrics_server is not None:
+            url_file = self._metrics_url_file()
+            try:  # (ours only: the address of this daemon's endpoint)
+                if url_file is not None and url_file.read_text(encoding="utf-8").strip() == self.metrics_server.url:
+                    url_file.unlink()
+            except OSError:
+                pass
             self.metrics_server.close()
             self.metrics_server = None
         if self.control is not None:

@@ -376,6 +376,11 @@ def test_metrics_endpoint_and_status_table(tmp_path):
         out["m"] = scrape(svc.metrics_server.url)
         out["cli"] = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "status", "--url",
                                      svc.metrics_server.url], capture_output=True, text=True, timeout=60)
+        # the config's port is 0 (any free one): `status -c` finds the address the daemon noted
+        out["noted"] = (tmp_path / "run" / "metrics.url").read_text().strip()
+        out["by_config"] = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "status", "-c",
+                                           str(tmp_path / "m.toml")], capture_output=True, text=True, timeout=60)
+        out["url"] = svc.metrics_server.url
         kill(signal.SIGTERM)
 
     t = in_thread(script)
@@ -392,6 +397,12 @@ def test_metrics_endpoint_and_status_table(tmp_path):
     assert "camera cam0: up" in table
     cli = out["cli"]
     assert cli.returncode == 0 and "perception" in cli.stdout and "tracking:" in cli.stdout, cli.stderr
+    by_config = out["by_config"]
+    assert out["noted"] == out["url"] and by_config.returncode == 0 and "tracking:" in by_config.stdout, by_config
+    assert not (tmp_path / "run" / "metrics.url").exists()  # (gone with the daemon)
+    gone = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "status", "-c", str(tmp_path / "m.toml")],
+                          capture_output=True, text=True, timeout=60)
+    assert gone.returncode == 2 and "port is 0 (any free port)" in gone.stderr and "--url" in gone.stderr, gone
 
 
 def test_counters_and_histograms_keep_counting_across_a_reload(tmp_path):
