@@ -363,6 +363,10 @@ class OutputConfig(Section):
     udp_port: int | None = Field(None, gt=0, lt=65536, description="vmc: UDP port (default 39539)")
     tcp_port: int | None = Field(None, ge=0, lt=65536, description="websocket: TCP port (default 8479; 0 = any free)")
     token: str | None = Field(None, description="websocket: clients must send this token (?token=... or Bearer)")
+    origins: list[str] = Field(default_factory=list, description="websocket: web pages (their Origin, "
+                               "e.g. \"https://viewer.example\"; \"null\" for a page opened from a file) that may "
+                               "connect without the token; clients that send no Origin (scripts, avatar apps) "
+                               "always may, a page of any other site only with the token")
     path: str | None = Field(None, description="file sinks: output path")
     fps: float | None = Field(None, gt=0, description="file sinks: frame rate written (default: from timestamps)")
     gender: Literal["neutral", "male", "female"] | None = Field(
@@ -389,6 +393,16 @@ class OutputConfig(Section):
             raise ValueError('"recorder" is not an output kind: the MCAP recording is configured by '
                              "[recording] (enabled = true)")
         return v
+
+    @field_validator("origins")
+    @classmethod
+    def _page_origins(cls, v: list[str]) -> list[str]:
+        # what a browser sends: scheme://host[:port], or "null" (a file:// page); anything else
+        # would never match, and the page would get a silent 403
+        bad = [o for o in v if o.strip().lower() != "null" and not re.fullmatch(r"(?i)https?://[^/\s?#]+", o.rstrip("/"))]
+        if bad:
+            raise ValueError(f"{bad}: each origin is scheme://host[:port] (e.g. \"https://viewer.example\") or \"null\"")
+        return [o.strip().rstrip("/").lower() for o in v]
 
     @field_validator("max_take_s")
     @classmethod
@@ -449,7 +463,7 @@ OUTPUT_KEYS: dict[str, tuple[str, ...]] = {
     "cubemars": _CAN_KEYS + ("mit_kp", "mit_kd", "mit_ranges"),
     "dbc": _CAN_KEYS + ("dbc", "message", "static_signals"),
     "vmc": ("queue", "host", "udp_port"),
-    "websocket": ("queue", "host", "tcp_port", "token"),
+    "websocket": ("queue", "host", "tcp_port", "token", "origins"),
     "bvh": ("queue", "path", "fps"),
     "amass": ("queue", "path", "fps", "gender", "max_take_s"),
 }

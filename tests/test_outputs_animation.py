@@ -387,6 +387,39 @@ def test_websocket_schema_and_token():
     assert s.host == "127.0.0.1"
 
 
+def test_websocket_pages_of_other_sites_need_the_token_or_to_be_listed():
+    """Any site open in a browser on the machine could connect to ws://127.0.0.1:8479 and read
+    the poses (the output checked no Origin). Without a token a page must be one of the
+    output's origins (HTTP 403 otherwise); clients that send no Origin (scripts, avatar apps)
+    are served as before, and with a token the token decides."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    def hello(url, **kw):
+        with connect(url, **kw) as ws:
+            return json.loads(ws.recv(timeout=2))["type"]
+
+    s = ws_sink(origins=["https://viewer.example", "null"])
+    try:
+        url = f"ws://127.0.0.1:{s.port}/"
+        assert hello(url) == "hello"  # (no Origin: a script)
+        assert hello(url, origin="https://viewer.example") == "hello"
+        assert hello(url, origin="null") == "hello"  # (a page opened from a file, listed)
+        with pytest.raises(InvalidStatus) as e:
+            connect(url, origin="http://evil.example").close()
+        assert e.value.response.status_code == 403 and b"origins" in e.value.response.body
+    finally:
+        s.stop(1.0)
+    assert s.stats()["rejected"] == 1
+    s = ws_sink(token="s3cret")
+    try:  # (with a token, the token decides, whatever the page)
+        assert hello(f"ws://127.0.0.1:{s.port}/?token=s3cret", origin="http://evil.example") == "hello"
+    finally:
+        s.stop(1.0)
+    with pytest.raises(ValueError, match="scheme://host"):
+        OutputConfig(kind="websocket", origins=["viewer.example/path"])
+
+
 def _read_seqs(ws, got: list, stop) -> threading.Thread:
     """A thread appending the ``seq`` of every pose ``ws`` receives to ``got`` until ``stop``."""
 

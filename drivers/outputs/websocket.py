@@ -2,7 +2,9 @@
 
 Bind ``host:tcp_port`` (default 127.0.0.1:8479). With ``token`` set, a client
 must send it as ``?token=...`` in the URL or as ``Authorization: Bearer ...``;
-others get HTTP 401.
+others get HTTP 401. Without a token, a client that sends an ``Origin`` (a web page) must be
+one of ``origins`` (HTTP 403 otherwise): any site open in a browser on the machine could read
+the pose stream; clients without one (scripts, avatar apps) are served.
 
 Each client has a single latest-value slot: a pose replaces any pose that
 client has not been sent yet (counted in ``stats()["client_skips"]``), so a
@@ -111,6 +113,9 @@ class WebSocketSink(EventSink):
         self.host = cfg.host
         self.port = DEFAULT_PORT if cfg.tcp_port is None else cfg.tcp_port
         self.token = cfg.token
+        # web pages that may connect without the token (their Origin); no Origin (a script, an
+        # avatar app) always may: a page of another site open in the browser read the poses
+        self.origins = set(getattr(cfg, "origins", None) or ())
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
         self._ws_thread: threading.Thread | None = None
@@ -139,6 +144,11 @@ class WebSocketSink(EventSink):
             if not self._authorised(request):
                 self.rejected += 1
                 return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong token\n")
+            origin = request.headers.get("Origin")
+            if origin is not None and not self.token and origin.strip().rstrip("/").lower() not in self.origins:
+                self.rejected += 1
+                return connection.respond(HTTPStatus.FORBIDDEN, f"a page of {origin} may not read the poses: "
+                                          "add it to this output's origins, or set a token\n")
             return None
 
         self._stopped = asyncio.get_running_loop().create_future()
