@@ -538,7 +538,7 @@ def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAME
                           f"{MIN_FRAMES} frames or more that both views saw the person in)")
     probe = cfg.model_copy(update={"outputs": [], "cameras": [c.model_copy(update={"realtime": False})
                                                                for c in cfg.cameras]})
-    log.info("--sync: finding the videos' time offsets from the first %d frame sets", frames)
+    log.info("--sync: finding the videos' time offsets from up to the first %d frame sets", frames)
     run = run_replay(probe, fast=True, calibration=calibration, max_frames=frames, components=components)
     tracks = tracks_from_results(run.results, names)
     cams = run.calibration or calibration
