@@ -26,6 +26,7 @@ Qualisys ``.qca.txt`` (the Pose2Sim demo's rig), see :func:`import_qca`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -119,6 +120,17 @@ def calibration_from_dict(doc: Mapping, source: str = "<calibration>") -> tuple[
         raise ConfigError(f"{source}: no camera table (a table with a 'matrix' key) found")
     _warn_if_millimetres(cams, source)
     return cams, meta
+
+
+def match_cameras(cams: Mapping[str, CameraModel], names: list[str]) -> tuple[dict[str, CameraModel], bool]:
+    """The calibration's camera for each of ``names`` (a rig's cameras): by name, or, when no
+    name is in common and the calibration has enough cameras, by order, renamed (cam01 against
+    Pose2Sim's cam_1). Only then: one unknown name among matching ones gave every camera
+    another's pose. Returns ({name: camera} of the matched ones, whether by order)."""
+    if cams and not any(n in cams for n in names) and len(cams) >= len(names):
+        ordered = list(cams.values())
+        return {n: dataclasses.replace(ordered[i], name=n) for i, n in enumerate(names)}, True
+    return {n: cams[n] for n in names if n in cams}, False
 
 
 #: cameras of a rig closer together than this (metres) all stand at one place: no pose yet

@@ -605,12 +605,17 @@ class Config(Section):
         30 fps, 12.5 at 60; else half: 16.7, 8.3), at most ADAPTIVE_MAX_MS and ``[rig]
         max_set_wait_ms`` (a set waits no longer for a frame), where the adaptive
         grouping starts (:class:`~mocapd.drivers.cameras.grouping.FrameGrouper`)."""
-        from mocapd.drivers.cameras.grouping import ADAPTIVE_MAX_MS
-
         if self.rig.sync_tolerance_ms is not None:
             return float(self.rig.sync_tolerance_ms)
+        return min(self.wanted_window_ms(), self.rig.max_set_wait_ms)
+
+    def wanted_window_ms(self) -> float:
+        """The adaptive grouping window the cameras' ``fps`` want, before ``max_set_wait_ms``
+        cuts it: its fraction of the slowest camera's period, at most ADAPTIVE_MAX_MS."""
+        from mocapd.drivers.cameras.grouping import ADAPTIVE_MAX_MS
+
         return min(1000.0 * self.grouping_window_fraction() / min((c.fps for c in self.cameras), default=60.0),
-                   ADAPTIVE_MAX_MS, self.rig.max_set_wait_ms)
+                   ADAPTIVE_MAX_MS)
 
     def outputs_dir(self) -> Path:
         """The folder relative ``[[outputs]]`` paths (file sinks, DBC files) are taken from:
@@ -861,17 +866,14 @@ def _check_rig(r: RigConfig | None, base: Config, probs: _Problems, names: list[
     file of intrinsics only) are refused as the pipeline refuses them."""
     if r is None or r.calibration is None:
         return
-    from mocapd.calibration.formats import load_calibration, one_place_problem
+    from mocapd.calibration.formats import load_calibration, match_cameras, one_place_problem
 
     try:
         cams = load_calibration(_resolve(base, r.calibration))
     except (MocapError, OSError, ValueError, KeyError, TypeError, IndexError) as e:
         probs.add(("rig", "calibration"), str(e))
         return
-    used = [n for n in cams if n in names]
-    if not used and len(cams) >= len(names):
-        used = list(cams)[: len(names)]
-    if (why := one_place_problem({n: cams[n] for n in used})) is not None:
+    if (why := one_place_problem(match_cameras(cams, list(names))[0])) is not None:
         probs.add(("rig", "calibration"), why)
 
 
@@ -1274,12 +1276,10 @@ def short_wait_note(cfg: Config) -> str | None:
     """A rig of several cameras whose ``[rig] max_set_wait_ms`` is shorter than the adaptive
     grouping window its cameras' ``fps`` want (the window is cut to the wait: a frame later
     than that comes after its set has gone), or None."""
-    from mocapd.drivers.cameras.grouping import ADAPTIVE_MAX_MS
-
     if len(cfg.cameras) < 2 or cfg.rig.sync_tolerance_ms is not None:
         return None
     fps = min(c.fps for c in cfg.cameras)
-    want = min(1000.0 * cfg.grouping_window_fraction() / fps, ADAPTIVE_MAX_MS)
+    want = cfg.wanted_window_ms()
     if cfg.rig.max_set_wait_ms >= want:
         return None
     return (f"rig.max_set_wait_ms ({cfg.rig.max_set_wait_ms:g}) is shorter than the grouping window of "

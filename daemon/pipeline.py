@@ -1011,22 +1011,18 @@ class Pipeline:
     def _match_calibration(self, cams: dict) -> dict:
         if not cams:
             return {}
+        from mocapd.calibration.formats import match_cameras, one_place_problem
+
         names = [c.name for c in self.cfg.cameras]
-        missing = [n for n in names if n not in cams]
-        if len(missing) == len(names) and len(cams) >= len(names):
-            # no name in common (e.g. cam01 vs cam_1): match by order, as Pose2Sim does. Only
-            # then: one unknown name among matching ones gave every camera another's pose
-            ordered = list(cams.values())
+        out, by_order = match_cameras(cams, names)
+        missing = [n for n in names if n not in out]
+        if by_order:  # (no name in common, e.g. cam01 vs cam_1: as Pose2Sim does)
             log.warning("calibration names %s do not match cameras %s: matching by order (%s)", list(cams),
-                        names, ", ".join(f"{n} <- {ordered[i].name}" for i, n in enumerate(names)))
-            cams = {n: dataclasses.replace(ordered[i], name=n) for i, n in enumerate(names)}
+                        names, ", ".join(f"{n} <- {k}" for n, k in zip(names, cams, strict=False)))
         elif missing:
             spare = [k for k in cams if k not in names]
             log.warning("cameras %s have no calibration: they use their FOV and no extrinsics%s", missing,
                         f" (the calibration's {spare} match no camera: renamed?)" if spare else "")
-        out = {n: cams[n] for n in names if n in cams}
-        from mocapd.calibration.formats import one_place_problem
-
         if (why := one_place_problem(out)) is not None:  # (it "triangulated" from one point)
             raise ConfigError(f"rig calibration: {why}")
         return out
@@ -2058,13 +2054,8 @@ class Pipeline:
         asked: "mocapd estop", "SIGUSR1", "preview page") is what the latch says."""
         self._estop_flag = True
         log.warning("EMERGENCY STOP (latched=%s, %s)", latched, reason)
-        if self._fanout is None:
-            return
-        latch = getattr(self._fanout, "latch", None)
-        if latched and latch is not None and hasattr(latch, "trip"):
-            latch.trip(reason)  # (the sinks' one shared latch, as Fanout.estop trips it)
-        else:
-            self._fanout.estop(latched=latched)
+        if self._fanout is not None:
+            self._fanout.estop(latched=latched, reason=reason)
 
     def clear_estop(self) -> bool:
         """Clear the latched e-stop; False when it did not take (an e-stop input of a sink is
@@ -2089,8 +2080,7 @@ class Pipeline:
     @property
     def estop_reason(self) -> str:
         """Why the sinks' shared latch is tripped ("" when it is not, or has no reason)."""
-        latch = getattr(self._fanout, "latch", None)
-        return str(getattr(latch, "reason", "") or "")
+        return str(getattr(self.estop_latch, "reason", "") or "")
 
     @property
     def source_errors(self) -> dict[str, str]:

@@ -9,6 +9,7 @@ small queue, the detector returns None when nobody is in view.
 from __future__ import annotations
 
 import collections
+import json
 import threading
 import time
 
@@ -301,7 +302,7 @@ class FakeFanout:
         for s in self.sinks:
             s.stop(timeout)
 
-    def estop(self, latched=True):
+    def estop(self, latched=True, reason="estop"):
         self.estops.append(latched)
         for s in self.sinks:
             s.estopped = True
@@ -380,3 +381,16 @@ def config(n_cams=1, calibrated=False, tmp=None, **sections):
     return validate_dict(d, src)
 
 
+
+
+def read_json(ws, stop: threading.Event, on_message) -> None:
+    """Each JSON message a ``websockets`` sync client receives, handed to ``on_message``, until
+    ``stop`` is set or the connection closes (a test's reader thread)."""
+    while not stop.is_set():
+        try:
+            m = json.loads(ws.recv(timeout=0.2))
+        except TimeoutError:
+            continue
+        except Exception:  # noqa: BLE001 - closed
+            return
+        on_message(m)

@@ -694,7 +694,7 @@ class _Fanout:
     def publish(self, pose):
         pass
 
-    def estop(self, latched=True):
+    def estop(self, latched=True, reason="estop"):
         pass
 
     def clear_estop(self):
