@@ -12,7 +12,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from camera_fakes import cut_mp4, noisy_video  # noqa: E402
-from daemon_fakes import FakeRig, FakeSink, calibration_for, make_components  # noqa: E402
+from daemon_fakes import FakeRig, FakeSink, calibration_for, make_components, read_json  # noqa: E402
 
 from mocapd.daemon.errors import ConfigError, MocapError  # noqa: E402
 from mocapd.daemon.replay import (  # noqa: E402
@@ -137,7 +137,6 @@ def test_replay_of_a_recording_gives_back_its_frames(tmp_path):
 def test_replay_feeds_the_preview_page_frames_with_their_camera_and_poses(tmp_path):
     """`mocapd replay --preview`: the page's feed gets each camera's perceived frames with
     their own keypoints and the fitted poses."""
-    import json
     import threading
     import time
 
@@ -154,20 +153,13 @@ def test_replay_feeds_the_preview_page_frames_with_their_camera_and_poses(tmp_pa
         with connect(f"ws://127.0.0.1:{preview.port}/ws") as ws:
             stop = threading.Event()
 
-            def read():
-                while not stop.is_set():
-                    try:
-                        m = json.loads(ws.recv(timeout=0.2))
-                    except TimeoutError:
-                        continue
-                    except Exception:  # noqa: BLE001 - closed
-                        return
-                    if m["type"] == "frame":
-                        got["frame"][m["camera"]] = m
-                    elif m["type"] == "pose":
-                        got["pose"] += 1
+            def take(m):
+                if m["type"] == "frame":
+                    got["frame"][m["camera"]] = m
+                elif m["type"] == "pose":
+                    got["pose"] += 1
 
-            t = threading.Thread(target=read, daemon=True)
+            t = threading.Thread(target=read_json, args=(ws, stop, take), daemon=True)
             t.start()
             run_replay(cfg, fast=True, calibration=calib, preview=preview,
                        components=make_components(rig, [FakeSink(queue_len=100)]))

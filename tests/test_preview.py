@@ -499,15 +499,9 @@ def test_a_page_that_stalls_gets_few_stale_values_then_the_newest():
     stop = threading.Event()
 
     def read_fast(ws):
-        while not stop.is_set():
-            try:
-                m = json.loads(ws.recv(timeout=0.2))
-            except TimeoutError:
-                continue
-            except Exception:  # noqa: BLE001 - closed
-                return
-            if m["type"] == "pose":
-                got.append(m["seq"])
+        from tests.daemon_fakes import read_json
+
+        read_json(ws, stop, lambda m: got.append(m["seq"]) if m["type"] == "pose" else None)
 
     try:
         with connect(url) as slow, connect(url) as fast:
