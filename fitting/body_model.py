@@ -234,6 +234,23 @@ class BodyModel:
             raise ModelError(f"body model {self.name!r}: {ids.size} vertices have no skin weight (their "
                              f"weights rows sum to 0 or less: vertex {', '.join(map(str, ids[:5]))}"
                              f"{', ...' if ids.size > 5 else ''})")  # fmt: skip
+        # SMPL's skinning is convex: a negative weight skins a vertex by extrapolation (posed,
+        # it leaves the body). Rounding noise of a float32 file is let through.
+        if np.any(neg := self.weights.min(1) < -1e-6):
+            ids = np.flatnonzero(neg)
+            raise ModelError(f"body model {self.name!r}: {ids.size} vertices have negative skin weights "
+                             f"(down to {self.weights.min():.3g}: vertex {', '.join(map(str, ids[:5]))}"
+                             f"{', ...' if ids.size > 5 else ''})")  # fmt: skip
+        # Joints and keypoints are weighted averages of vertices: a row that does not sum to 1
+        # puts its point towards the origin whatever the body (a row of zeros: at it).
+        for nm, names in (("J_regressor", SMPL_JOINTS), ("kp_regressor", HALPE_26)):
+            rs = getattr(self, nm).sum(1)
+            if bad := list(np.flatnonzero(np.abs(rs - 1.0) > 1e-2)):
+                what = "joint" if nm == "J_regressor" else "keypoint"
+                raise ModelError(f"body model {self.name!r}: {nm} rows must sum to 1 ({what}s are averages of "
+                                 "vertices): " + ", ".join(f"{what} {i} {names[i]!r} sums to {rs[i]:.3g}"
+                                                           for i in bad[:5])
+                                 + (", ..." if len(bad) > 5 else ""))  # fmt: skip
 
     def _build_pairs(self) -> KeypointPairs:
         K, W = self.kp_regressor, self.weights

@@ -610,3 +610,44 @@ def test_vertices_without_skin_weight_are_named(tmp_path, smpl_arrays):
     with pytest.raises(ModelError, match=r"w0\.npz: .*2 vertices have no skin weight \(their weights rows "
                                          r"sum to 0 or less: vertex 5, 332\)"):
         load_body_model(path)
+
+
+def test_negative_skin_weights_are_named(tmp_path, smpl_arrays):
+    """A vertex with weights (-0.5, 1.5) was loaded (its row summed above 0) and skinned by
+    extrapolation: posed, it leaves the body. SMPL's weights are convex; rounding noise
+    (-1e-9) is not refused."""
+    w = smpl_arrays["weights"].copy()
+    w[7] = 0.0
+    w[7, [1, 2]] = [-0.5, 1.5]
+    path = tmp_path / "wneg.npz"
+    np.savez(path, **{**smpl_arrays, "weights": w})
+    with pytest.raises(ModelError, match=r"wneg\.npz: .*1 vertices have negative skin weights \(down to "
+                                         r"-0\.5: vertex 7\)"):
+        load_body_model(path)
+    w[7, [1, 2]] = [-1e-9, 1.0 + 1e-9]
+    np.savez(path, **{**smpl_arrays, "weights": w})
+    assert load_body_model(path).weights.min() >= -1e-9
+
+
+@pytest.mark.parametrize("row_sum", [0.0, 0.5])
+def test_a_joint_regressor_row_that_is_no_average_is_named(tmp_path, smpl_arrays, row_sum):
+    """A J_regressor row of zeros (or one summing to 0.5) put that joint at (or towards) the
+    origin whatever the body: the fit then bent the limb to reach it. Joints are weighted
+    averages of vertices, so each row must sum to 1."""
+    J = smpl_arrays["J_regressor"].copy()
+    J[18] *= row_sum
+    path = tmp_path / "jreg.npz"
+    np.savez(path, **{**smpl_arrays, "J_regressor": J})
+    with pytest.raises(ModelError, match=rf"jreg\.npz: .*J_regressor rows must sum to 1 \(joints are "
+                                         rf"averages of vertices\): joint 18 'l_elbow' sums to {row_sum:g}"):
+        load_body_model(path)
+
+
+def test_a_keypoint_regressor_row_that_is_no_average_is_named(tmp_path, toy_npz_arrays):
+    K = toy_npz_arrays["kp_regressor"].copy()
+    K[HALPE_INDEX["l_big_toe"]] = 0.0
+    path = tmp_path / "kreg.npz"
+    np.savez(path, **{**toy_npz_arrays, "kp_regressor": K})
+    with pytest.raises(ModelError, match=r"kreg\.npz: .*kp_regressor rows must sum to 1 .*keypoint "
+                                         rf"{HALPE_INDEX['l_big_toe']} 'l_big_toe' sums to 0"):
+        load_body_model(path)
