@@ -90,10 +90,15 @@ def record(cfg, out: Path, *, cameras: list[str] | None = None, duration_s: floa
             src = open_camera(c, calib.get(c.name))
             sources.append(src)
             src.open()
-        sync_timelines(sources)
+        epoch = sync_timelines(sources)
         counts = {s.name: 0 for s in sources}
         errors: list[BaseException] = []
-        with McapRecorder(out, cfg.recording, metadata={"cameras": ",".join(counts)}) as rec:
+        # file-like cameras stamp their frames from the timeline's epoch: the recording's start
+        # (the first message written was whichever camera's thread came first); a live camera's
+        # first frame may be stamped before it (a driver's buffer), so its recording keeps the first's
+        timed = all(hasattr(s, "join_timeline") for s in sources)
+        with McapRecorder(out, cfg.recording, metadata={"cameras": ",".join(counts)},
+                          start_ns=epoch if timed else None) as rec:
             if calib:
                 rec.write_calibration({k: v for k, v in calib.items() if k in counts} or calib)
 

@@ -1140,7 +1140,11 @@ class Pipeline:
             d.mkdir(parents=True, exist_ok=True)
             path = d / time.strftime("mocapd-%Y%m%d-%H%M%S.mcap")
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._recorder = _RecorderThread(self.comp.make_recorder(path, self.cfg.recording), self.lossless)
+        # a replay's frames carry the file's own time, from the rig's time 0: that is the
+        # recording's start (the first message written was another camera's later frame as
+        # often as not, and an earlier camera's frames then replayed before the start)
+        start = {"start_ns": 0} if self.data_time else {}
+        self._recorder = _RecorderThread(self.comp.make_recorder(path, self.cfg.recording, **start), self.lossless)
         self.recording_file = path
         if self.calibration:
             self._recorder.put("write_calibration", dict(self.calibration))

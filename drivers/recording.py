@@ -28,7 +28,8 @@ the capture times: host ``time.monotonic_ns()`` for live cameras, the file's
 own time for a replay (``mocapd replay --out-recording``). The ``mocapd``
 metadata record is written just before the first message and holds the start
 on the messages' clock (``start_monotonic_ns``: the writer's ``start_ns``, else
-the first message's time; ``clock`` says ``monotonic`` when that is within 5 s
+the first message's time; a replay's recording is given 0, the rig's time 0, and
+``mocapd record`` of file cameras their timeline's epoch; ``clock`` says ``monotonic`` when that is within 5 s
 of this host's monotonic clock, else ``file``) and the wall-clock time
 (``start_unix_ns``) for tools that want dates. A calibration written without a
 time gets the recording's time: the first message's (it is still written

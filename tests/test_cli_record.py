@@ -228,3 +228,19 @@ def test_a_file_played_in_real_time_says_how_many_frames_it_skipped_being_late(t
             assert "realtime = false records every frame" in text
         else:
             assert n == 200 and "skipped" not in text, text
+
+
+def test_the_recordings_start_is_the_rigs_timeline_start_whichever_camera_writes_first(tmp_path):
+    """File-like cameras play on one timeline from its epoch: that is the recording's start,
+    not the first message written (one reader thread per camera: whichever wrote first; a
+    camera whose frames lie earlier than that one's replayed before the start, at negative
+    times). Both cameras here lie 5 ms on (``time_offset_ms``): the start is 5 ms before
+    their first frames, and a replay plays them at 5 ms."""
+    cfg = write_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace("fps = 30\n", "fps = 30\nrealtime = false\ntime_offset_ms = 5.0\n"))
+    out = tmp_path / "x.mcap"
+    assert cli_main(["record", "-c", str(cfg), "-o", str(out), "--frames", "3"]) == 0
+    r = read_recording(out)
+    assert r.complete
+    firsts = {k: v[0].timestamp_ns for k, v in r.frames.items()}
+    assert set(firsts.values()) == {r.start_ns + 5_000_000}, (firsts, r.start_ns)

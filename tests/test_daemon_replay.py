@@ -926,3 +926,39 @@ def test_a_replay_with_a_negative_time_offset_skips_and_counts_the_frames_before
     assert run.extra["before_start"] == {"cam1": 1}  # (frames at 0 and 50 ms: the first lands at -50)
     assert dict(summary_rows(run))["cam1 before start"].startswith("1 frame(s) before the rig's time 0")
     assert len(run.results) >= 11
+
+
+def test_a_replays_recording_starts_at_the_rigs_time_0_whichever_camera_writes_first(tmp_path):
+    """``replay --out-recording`` stamps frames with the file's own time, from the rig's time 0;
+    the recording's start is that 0, not the first message written. It was the first written:
+    of four cameras whose first frames lay 0-12 ms apart, whichever the threads wrote first
+    (the demo's cam03 at 3.3 ms), so replaying that recording put cam01's first frame at
+    -3.3 ms, and recording that replay clamped it to 0 with a warning while its keypoints and
+    pose kept -3.3 ms. Here both videos lie 5 ms on (their cameras' ``time_offset_ms``): the
+    start is 0 and the frames keep their 5 ms, as the poses do."""
+    import cv2
+
+    from mocapd.daemon.config import validate_dict
+    from mocapd.drivers.recording import read_recording
+
+    vids = []
+    for n in ("cam0", "cam1"):
+        p = tmp_path / f"{n}.avi"
+        w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (64, 48))
+        for i in range(6):
+            w.write(np.full((48, 64, 3), 10 * i, np.uint8))
+        w.release()
+        vids.append(p)
+    base = validate_dict({"cameras": [{"name": n, "kind": "fake", "time_offset_ms": 5.0} for n in ("cam0", "cam1")],
+                          "metrics": {"enabled": False}, "preview": {"enabled": False}}, "<t>")
+    cfg = replay_config(vids, base, outputs=False)
+    comp = _real_video_components(FakeRig())
+    comp.make_recorder = pytest.importorskip("mocapd.drivers.recording").McapRecorder
+    run, err = _in_thread(lambda: run_replay(cfg, fast=True, calibration=calibration_for(["cam0", "cam1"]),
+                                             components=comp, out_recording=tmp_path / "r.mcap"), 60)
+    assert err is None, err
+    rec = read_recording(tmp_path / "r.mcap", images=False)
+    assert rec.complete and rec.metadata["mocapd"]["start_monotonic_ns"] == "0"
+    assert rec.start_ns == 0
+    assert min(r.timestamp_ns for r in run.results) == 5_000_000
+    assert min(k.timestamp_ns for k in rec.keypoints["cam0"]) == 5_000_000
