@@ -1130,3 +1130,27 @@ def test_a_full_disk_keeps_the_bvh_take_in_one_whole_file(tmp_path):
             np.testing.assert_allclose(got[name], p.joints_m[j], atol=2e-5)
     assert r.stderr.count("File too large") == 1, r.stderr  # the refusal, once
     assert r.stderr.count("writable again") == 1, r.stderr
+
+
+def test_poses_after_a_clock_that_went_back_are_kept_not_merged_away(tmp_path):
+    """The pipeline follows a camera whose clock went back (a re-anchor: its poses then come
+    with earlier stamps than the last). Every one of them fell in a slot already written, so
+    BVH and AMASS left them all out as ``merged`` until the new clock caught up with the old
+    one: a clock that went back a minute lost a minute of the take. The grid restarts at such a
+    pose instead, as after a long silence; a pose a little out of order is still left out."""
+    from mocapd.drivers.outputs.bvh import BvhWriter
+    from mocapd.drivers.outputs.timegrid import resample
+
+    dt = 1e9 / 60
+    t = [round(k * dt) for k in range(30)]
+    t.append(t[-1] - 5_000_000)  # a pose a little out of order: left out
+    base = 60_000_000_000 - 70_000_000_000  # the clock went back 10 s
+    t += [t[29] + base + round(k * dt) for k in range(1, 31)]
+    a, b, w, filled, t_out = resample(t, 1 / 60)
+    assert len(a) == 60 and not filled.any()
+    assert sorted(set(a.tolist())) == [*range(30), *range(31, 61)]
+    w = BvhWriter(tmp_path / "j.bvh", fps=60, settle=5)
+    for ti in t:
+        w.write(make_pose(t_ns=ti))
+    w.close()
+    assert len(parse_bvh((tmp_path / "j.bvh").read_text())[2]) == 60 and w.merged == 1

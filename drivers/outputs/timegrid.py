@@ -5,7 +5,8 @@ it cannot fit in time.
 Each slot of the grid holds the pose nearest its time (the other poses of a slot are left
 out: a pose rate above the grid's); the slots between two poses (a gap) are filled by
 interpolating between those poses at the slots' own times; a silence longer than
-:data:`MAX_FILL_S` is not filled: the grid restarts at the next pose. :class:`GridResampler`
+:data:`MAX_FILL_S` is not filled: the grid restarts at the next pose, as it does at a pose
+more than :data:`MAX_BACK_S` before its last slot (a clock that went back). :class:`GridResampler`
 does it as the poses come (BVH), :func:`resample` for a whole take (AMASS).
 """
 
@@ -18,6 +19,10 @@ import numpy as np
 from mocapd.fitting import rotations as rot
 
 MAX_FILL_S = 10.0  # a longer gap between poses restarts the grid instead of being filled
+#: a pose this far before the grid's last slot is on a clock that went back (the pipeline
+#: follows a camera's clock again after half a second behind): the grid restarts at it, as
+#: after a long silence (each such pose was left out, until the new clock caught up)
+MAX_BACK_S = 0.5
 ESTIMATE_FRAMES = 30  # without a configured fps, the spacing comes from this many first poses
 
 
@@ -78,6 +83,13 @@ class GridResampler:
             self._t0, self._slot, self._cand = t_ns, 0, (t_ns, item)
             return []
         k = int(np.floor((t_ns - self._t0) * 1e-9 / self.dt + 0.5))
+        if (self._slot - k) * self.dt > MAX_BACK_S:  # a clock that went back: the grid restarts
+            out = self._emit() if self._cand is not None else []
+            k = self._slot + 1
+            self._t0 = t_ns - round(k * self.dt * 1e9)
+            self._last = None
+            self._slot, self._cand = k, (t_ns, item)
+            return out
         if k <= self._slot:
             c = self._cand
             if k == self._slot and c is not None and abs(t_ns - self._slot_ns(k)) < abs(c[0] - self._slot_ns(k)):
