@@ -619,3 +619,27 @@ def test_an_mcap_camera_whose_topic_the_recording_lacks_fails_at_open_naming_wha
                                  realtime=False)).open()
     with open_camera(CameraConfig(name="left", kind="mcap", path=str(path), realtime=False)) as cam:
         assert cam.read(1.0) is not None
+
+
+def test_an_mcap_camera_played_in_real_time_keeps_to_the_recordings_frame_rate(tmp_path, monkeypatch):
+    """The frame period a realtime MCAP camera skips late frames by is the recording's, not the
+    config's ``fps`` (default 30; ``mocapd replay take.mcap`` sets none): a 60 fps take read
+    40 ms after its first frame delivered frame 1, 23 ms behind its time, as if a frame were
+    33 ms, instead of skipping it for frame 2 as a 60 fps camera read late drops. The period
+    came from the recording only for a looping camera. (A simulated clock.)"""
+    import types
+
+    import mocapd.drivers.cameras.files as files
+
+    clock = {"ns": 5 * 10**9}
+    fake = types.SimpleNamespace(monotonic_ns=lambda: clock["ns"], monotonic=lambda: clock["ns"] / 1e9,
+                                 sleep=lambda s: clock.__setitem__("ns", clock["ns"] + round(max(0.0, s) * 1e9)))
+    path = _synthetic_take(tmp_path / "take.mcap", "c", 60, 8)
+    monkeypatch.setattr(files, "time", fake)
+    with open_camera(CameraConfig(name="c", kind="mcap", path=str(path), realtime=True)) as cam:
+        first = cam.read(1.0)
+        clock["ns"] += 40_000_000
+        nxt = cam.read(1.0)
+    assert first.meta["pts_ns"] == 0
+    assert nxt.meta["pts_ns"] == 2 * round(1e9 / 60), nxt.meta["pts_ns"] / 1e6
+    assert cam.late_skipped == 1

@@ -100,8 +100,10 @@ class McapCamera(_TimelineSource):
         meta = self._scan.report.metadata.get("mocapd", {})
         if "start_monotonic_ns" in meta and self._start_ns is None:  # a rewind keeps the start it found
             self._start_ns = int(meta["start_monotonic_ns"])
-        if self.cfg.loop and self.loops == 0 and self._span is _UNREAD:
-            self._span = self._summary_span()  # (once; sets the recording's frame period)
+        if self.loops == 0 and self._span is _UNREAD:
+            # (once; sets the recording's frame period, which a realtime play skips late frames
+            # by: the config's fps, 30 by default, took a 60 fps take's frames for 33 ms ones)
+            self._span = self._summary_span()
 
     def _check_topic(self, p: Path) -> None:
         """DeviceNotAvailable naming the recording's cameras when it has no ``self.topic``
@@ -217,7 +219,8 @@ class McapCamera(_TimelineSource):
         """The recording's length from its summary (last message − start + one frame
         period, the period from this camera's message count), None without a summary. The
         period also becomes the wrap's when looping alone (it was ``fps``'s: a 60 fps take
-        looped with a 33 ms hole at ``fps = 30``). The summary is read once per camera."""
+        looped with a 33 ms hole at ``fps = 30``) and the one realtime play skips late frames
+        by. The summary is read once per camera, at the first open."""
         if self._span is _UNREAD:
             self._span = self._summary_span()
         return self._span
