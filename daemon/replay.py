@@ -7,7 +7,8 @@ byte-identical POSES.npz on every run. ``--realtime`` plays the files at
 their recorded timing through the live (dropping) pipeline, like a camera.
 
 POSES.npz (written with fixed zip metadata, uncompressed, no pickles):
-``poses (T,72)``, ``betas (B,)`` (the body model's B; 10 zeros when no frame got a pose), ``trans (T,3)``, ``scale (T,)``,
+``poses (T,72)``, ``betas (B,)`` (the body model's B, the last pose's; 10 zeros when no frame got a pose),
+``betas_per_frame (T,B)`` (each row's own, NaN without a pose), ``trans (T,3)``, ``scale (T,)``,
 ``kp2d (C,T,26,2)``, ``kp2d_conf (C,T,26)``, ``kp3d (T,26,3)``,
 ``kp3d_conf (T,26)``, ``timestamps_ns (T,)``, ``tracking (T,)`` (str:
 tracking / lost / reacquired / none), plus ``cameras (C,)``, ``frame``,
@@ -251,11 +252,16 @@ def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float
             scale[t] = r.pose.scale
             betas = np.asarray(r.pose.betas, dtype=np.float64)
             frame = r.pose.frame
+    # each row's own shape (a streaming fit settles it over the first frames); NaN without a pose
+    betas_rows = np.full((T, betas.size), np.nan)
+    for t, r in enumerate(results):
+        if r.pose is not None and np.size(r.pose.betas) == betas.size:
+            betas_rows[t] = np.asarray(r.pose.betas, dtype=np.float64).ravel()
     if fps is None:
         d = np.diff(ts)
         fps = snap_rate(float(1e9 / np.median(d))) if d.size and np.median(d) > 0 else 0.0
     return {
-        "poses": poses, "betas": betas, "trans": trans, "scale": scale, "kp2d": kp2d, "kp2d_conf": kp2d_conf,
+        "poses": poses, "betas": betas, "betas_per_frame": betas_rows, "trans": trans, "scale": scale, "kp2d": kp2d, "kp2d_conf": kp2d_conf,
         "kp3d": kp3d, "kp3d_conf": kp3d_conf, "timestamps_ns": ts, "tracking": tracking,
         "cameras": np.array(cameras, dtype="<U64"), "frame": np.array(frame, dtype="<U64"),
         "mocap_framerate": np.array(round(fps, 6)), "gender": np.array(gender or "neutral", dtype="<U16"),

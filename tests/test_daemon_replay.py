@@ -962,3 +962,23 @@ def test_a_replays_recording_starts_at_the_rigs_time_0_whichever_camera_writes_f
     assert rec.start_ns == 0
     assert min(r.timestamp_ns for r in run.results) == 5_000_000
     assert min(k.timestamp_ns for k in rec.keypoints["cam0"]) == 5_000_000
+
+
+def test_poses_npz_keeps_each_rows_shape():
+    """A streaming fit settles its shape over the first frames (the demo's third beta went
+    from -0.5 to -3.1 in 30 frames): POSES.npz kept only the last pose's betas, so its early
+    rows could not be posed as they were fitted (up to 50 mm off on the demo). Each row's
+    betas are in ``betas_per_frame`` (NaN without a pose); ``betas`` stays the last pose's."""
+    import dataclasses
+
+    from mocapd.daemon.pipeline import FrameResult
+    from mocapd.daemon.replay import results_to_arrays
+
+    poses = [dataclasses.replace(_pose_for_rows(), betas=np.full(10, i + 1.0)) for i in range(3)]
+    rows = [FrameResult(t, t, {}, None, p, "tracking" if p is not None else None, {}, None)
+            for t, p in enumerate([poses[0], None, poses[1], poses[2]])]
+    d = results_to_arrays(rows, ["cam0"])
+    assert d["betas_per_frame"].shape == (4, 10)
+    np.testing.assert_array_equal(d["betas_per_frame"][[0, 2, 3], 0], [1.0, 2.0, 3.0])
+    assert np.isnan(d["betas_per_frame"][1]).all() and d["betas"][0] == 3.0
+    assert results_to_arrays([], ["cam0"])["betas_per_frame"].shape == (0, 10)
