@@ -1154,3 +1154,22 @@ def test_poses_after_a_clock_that_went_back_are_kept_not_merged_away(tmp_path):
         w.write(make_pose(t_ns=ti))
     w.close()
     assert len(parse_bvh((tmp_path / "j.bvh").read_text())[2]) == 60 and w.merged == 1
+
+
+def test_bvh_never_truncates_a_file_that_appeared_while_its_skeleton_settled(tmp_path, caplog):
+    """The sink picks a free name at open, but the file is created only once the skeleton
+    has settled (30 poses later). A file written under that name meanwhile (a reload's old
+    sink still closing, another process) was truncated (O_TRUNC) and its take lost. Now the
+    take goes to the next free name."""
+    from mocapd.drivers.outputs.bvh import BvhWriter
+
+    w = BvhWriter(tmp_path / "take.bvh", fps=100, settle=2)
+    w.write(make_pose(t_ns=0))
+    (tmp_path / "take.bvh").write_text("an earlier take\n")
+    for k in range(1, 4):
+        w.write(make_pose(t_ns=k * 10_000_000))
+    w.close()
+    assert (tmp_path / "take.bvh").read_text() == "an earlier take\n"
+    assert w.path == tmp_path / "take-2.bvh"
+    _, _, rows = parse_bvh(w.path.read_text())
+    assert len(rows) == 4

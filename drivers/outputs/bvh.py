@@ -166,7 +166,12 @@ class BvhWriter:
         grid = GridResampler(grid_spacing([t for t, _, _ in self._pending], self.fps))
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._f = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o644)
+            while True:  # never over a file that appeared while the skeleton settled: the next name
+                try:
+                    self._f = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o644)
+                    break
+                except FileExistsError:
+                    self.path = take_path(self.path)
         except OSError as e:
             raise RecordingError(f"{self.path}: cannot write BVH: {e}") from e
         self._grid = grid
@@ -384,6 +389,7 @@ class BvhSink(EventSink):
     def _close(self) -> None:
         if self.writer is not None:
             self.writer.close()
+            self.path = self.writer.path  # (moved on when a file took its name meanwhile)
             if self.writer.frames:
                 log.info("BVH %s: %d frames", self.path, self.writer.frames)
             else:  # (an empty take leaves no file, as the AMASS sink says too)
@@ -392,5 +398,5 @@ class BvhSink(EventSink):
     def stats(self) -> dict:
         w = self.writer
         return {**super().stats(), "frames": w.frames if w else 0, "skipped_nonfinite": w.skipped if w else 0,
-                "filled": w.filled if w else 0, "merged": w.merged if w else 0, "path": str(self.path),
+                "filled": w.filled if w else 0, "merged": w.merged if w else 0, "path": str(w.path if w else self.path),
                 "buffered": w.buffered if w else 0, "lost": w.lost if w else 0}
