@@ -396,9 +396,10 @@ class HardwareSink(Sink):
         if (~ok & ~limp).any():
             bad = ", ".join(f"{names[k]} ({'no reading' if not np.isfinite(pos[k]) else f'{pos[k]:g}'})"
                             for k in np.flatnonzero(~ok & ~limp))
+            hint = getattr(self.driver, "silence_hint", None)  # the device answered nothing at all
             self._run_log(None, ("no position", bad), logging.WARNING,
-                          "output %s: no valid position from %s: starting from the %s there", self.name, bad,
-                          fell_back)  # fmt: skip
+                          "output %s: no valid position from %s: starting from the %s there%s", self.name, bad,
+                          fell_back, f"; {hint}" if hint else "")  # fmt: skip
         out = np.where(ok, pos, base)
         lo, hi = self.retarget.lo, self.retarget.hi
         beyond = ok & ((out < lo) | (out > hi))

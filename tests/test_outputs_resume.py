@@ -140,6 +140,22 @@ def test_a_silent_or_impossible_dynamixel_reading_falls_back_with_a_warning(dxl,
         s._shutdown(0.05)
 
 
+@needs_pty
+def test_a_dynamixel_chain_that_answers_nothing_is_named_with_what_to_check(dxl, caplog):
+    """Not one servo answers the Present Position read (wrong baud rate, ids, wiring, power): the
+    warning says so and what to check, not only "no reading" per channel."""
+    dxl.silent.update({1, 2, 3})
+    s = dxl_sink(dxl)
+    try:
+        with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+            s._tick(0.0)
+        msg = " ".join(r.getMessage() for r in caplog.records)
+        assert "ch0 (no reading), ch1 (no reading), ch2 (no reading): starting from the neutral" in msg
+        assert "no servo answered" in msg and "baud rate" in msg and "57600" in msg
+    finally:
+        s._shutdown(0.05)
+
+
 # -------------------------------------------------------------------- Maestro
 class FakeMaestro(threading.Thread):
     """A Maestro on a pseudo-terminal (compact protocol): Set Target (84), Set Speed (87), and
@@ -233,6 +249,27 @@ def test_a_maestro_without_a_position_starts_from_neutral(reply, request, caplog
         else:
             assert warned == ["output maestro: no valid position from ch0 (no reading), ch1 (no reading): "
                               "starting from the neutral there"]
+    finally:
+        s.driver.close()
+        m.close()
+
+
+@needs_pty
+def test_a_maestro_that_answers_nothing_is_named_with_its_serial_mode(caplog):
+    """A Maestro in a UART serial mode ignores what comes on its USB command port (Pololu's user's
+    guide, "Serial Settings"), and the TTL port is no command port: Get Position gets no byte
+    back, and no target moves a servo. The warning says the Maestro answered nothing and what
+    to set, not only "no reading" per channel."""
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    m.reply = lambda ch, out: b""
+    s = maestro_sink(m.port)
+    try:
+        with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+            s._tick(0.0)
+        (msg,) = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+        assert msg.startswith("output maestro: no valid position from ch0 (no reading), ch1 (no reading): "
+                              "starting from the neutral there; the Maestro answered nothing")
+        assert "USB Dual Port" in msg and "command port" in msg and 'protocol = "pololu"' in msg
     finally:
         s.driver.close()
         m.close()

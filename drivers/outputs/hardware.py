@@ -440,6 +440,9 @@ class Driver:
         # no pulses, after the safe-off or at its start-up): NaN there, an expected state, not a
         # reading gone wrong
         self.limp = np.zeros(len(self.channels), dtype=bool)
+        # set by read_positions when the device answered nothing at all (no byte on a port where a
+        # device would answer): what to check, added to the sink's "no valid position" warning
+        self.silence_hint: str | None = None
 
     def validate(self) -> None:
         """Encode min, neutral and max once: limits the wire cannot carry (or would not take as a
@@ -582,6 +585,8 @@ class MaestroDriver(Driver):
         reply = self.link.query(ask, wait, lambda b: len(b) >= n)
         out = np.full(len(self.index), np.nan)
         self.limp = np.zeros(len(self.index), dtype=bool)
+        # not a byte back: the Maestro takes no command there either (its targets move nothing)
+        self.silence_hint = None if reply or self.link.loopback else MAESTRO_SILENT
         if len(reply) == n:
             q = np.frombuffer(reply, dtype="<u2").astype(np.float64)
             out = np.where(q > 0, q / 4.0, np.nan)
@@ -598,6 +603,13 @@ class MaestroDriver(Driver):
         zeros = np.zeros(len(self.channels), dtype=np.int64)
         self.link.write(maestro.encode_targets(self.cfg.protocol or "compact", self.index, zeros,
                                                self.cfg.device_number))
+
+
+MAESTRO_SILENT = ("the Maestro answered nothing: in a UART serial mode it ignores its USB command port (set "
+                  "Serial mode to \"USB Dual Port\" in the Maestro Control Center), and of its two USB ports "
+                  "only the first, the command port (usually /dev/ttyACM0), takes commands; on its RX/TX pins "
+                  "check baudrate, and in \"UART, detect baud rate\" mode give protocol = \"pololu\" (its 0xAA "
+                  "goes first)")
 
 
 class Ssc32Driver(Driver):
@@ -693,6 +705,9 @@ class DynamixelDriver(Driver):
         """Sync Read of Present Position (X series 132, 4 bytes, signed counts). A servo that
         does not answer, answers with a status error, a bad CRC or the wrong length: NaN."""
         got = self._sync_read(PRESENT_POSITION_ADDRESS, 4)
+        self.silence_hint = None if got or self.link.loopback else (
+            f"no servo answered: check the ids, the baud rate (baudrate {self.baudrate}; the servos' factory "
+            "setting is 57600), the wiring and the servos' power")
         per_unit = {"deg": 360.0, "rad": 2 * math.pi, "turns": 1.0}
         out = np.full(len(self.index), np.nan)
         for k, (i, c) in enumerate(zip(self.index.tolist(), self.channels, strict=True)):
