@@ -877,6 +877,36 @@ def test_a_serial_port_another_sink_holds_is_refused_and_retried_not_shared():
     assert la.connected and lb.connected
 
 
+def test_a_port_the_user_may_not_open_says_how_to_get_access(monkeypatch):
+    """/dev/ttyACM0 and /dev/ttyUSB0 belong to group dialout (0660): a user not in it gets
+    EACCES from open(2), retried for ever. The fault says what grants access. (The refusal is
+    made where pyserial opens the tty, so its own exception and message come through.)"""
+    import errno
+    import os
+
+    import serial.serialposix
+
+    master, slave = os.openpty()
+    port = os.ttyname(slave)
+    real_open = serial.serialposix.os.open
+
+    def refuse(path, *a, **kw):
+        if path == port:
+            raise PermissionError(errno.EACCES, "Permission denied", path)
+        return real_open(path, *a, **kw)
+
+    monkeypatch.setattr(serial.serialposix.os, "open", refuse)
+    try:
+        s = hw_sink("maestro", chans=[one_channel("maestro", 2, 1500.0, "us", 1000, 2000)], port=port)
+        s._tick(0.0)
+        assert not s.connected and s.errors == 1
+        assert "Permission denied" in s.last_error and port in s.last_error
+        assert "dialout" in s.last_error and "usermod" in s.last_error
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
 def test_a_stop_during_the_back_off_still_sends_the_safe_off(request):
     """The link is down after a fault (a CAN send refused, a USB glitch) when the daemon is
     stopped: one connection attempt carries the safe-off, as for an e-stop in the back-off.

@@ -82,6 +82,9 @@ class SerialLink:
             why = str(e)
             if "exclusively lock" in why:
                 why = "in use by another process (a second mocapd?): " + why
+            elif getattr(e, "errno", None) == errno.EACCES:  # serial ttys are root:dialout 0660
+                why += (" (only root and the port's group, usually dialout, may open it: `sudo usermod -aG dialout "
+                        "$USER`, then log in again; the service, systemd/mocapd.service, runs in dialout)")
             raise DeviceNotAvailable(f"serial port {self.url}: {why}") from e
         self._fd = self.serial.fileno() if _plain_posix_port(self.serial) else None
         # loop://'s out_waiting is its echo not yet read back, not bytes on their way out
