@@ -235,8 +235,8 @@ PULSE_RANGE_US: dict[str, tuple[float, float, str]] = {
 def command_range(kind: str, unit: str, counts_per_turn: int = 4096) -> tuple[float, float, str] | None:
     """The commands (in ``unit``) a kind's wire takes as a position, inclusive, and what that
     range is; None where no such fixed range applies (CAN kinds: their own checks)."""
-    if kind in PULSE_RANGE_US:
-        return PULSE_RANGE_US[kind]
+    if kind in PULSE_RANGE_US:  # (another unit is refused for the kind: no range of its own)
+        return PULSE_RANGE_US[kind] if unit == "us" else None
     if kind == "dynamixel" and counts_per_turn > 0:
         import math
 

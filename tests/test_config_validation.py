@@ -486,6 +486,16 @@ def test_servo_limits_at_the_ends_of_the_range_load(tmp_path, kind, unit, lo, hi
     load_config(write(tmp_path, CAMERA + f'[[outputs]]\nkind = "{kind}"\nport = "loop://"\n' + channel(0, unit, lo, hi)))
 
 
+@pytest.mark.parametrize("kind", ["maestro", "ssc32"])
+def test_a_servo_channel_in_degrees_is_one_problem_the_unit(tmp_path, kind):
+    """A hobby-servo channel given in degrees (0..180) is refused for its unit; its limits were
+    also read as microseconds ("0 deg is outside 64..4095.75 deg"), a second message about a
+    range the channel never claimed."""
+    got = problems(write(tmp_path, CAMERA + f'[[outputs]]\nkind = "{kind}"\nport = "loop://"\n'
+                         + channel(0, "deg", 0.0, 180.0)))
+    assert [msg for *_, msg in got] == [f"channel 'c0': a {kind} output takes unit us, not deg"]
+
+
 def test_two_outputs_on_one_serial_port_are_refused(tmp_path):
     """Two maestro outputs on one port passed and would interleave their writes on one device;
     a symlink (/dev/serial/by-id/...) to the same device and a spy:// wrapping it count too.
