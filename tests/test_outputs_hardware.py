@@ -638,9 +638,58 @@ def test_maestro_set_speed_from_max_speed_matches_doc_vector():
     assert drain(s)[:4] == bytes.fromhex("87 05 0C 01")
     p = hw_sink("maestro", chans=[ch], protocol="pololu")
     p._tick(0.0)
-    assert drain(p)[:7] == bytes.fromhex("AA AA 0C 07 05 0C 01")  # auto-baud byte, then the Pololu form
+    assert drain(p)[:6] == bytes.fromhex("AA 0C 07 05 0C 01")  # the Pololu form (its 0xAA: the baud byte)
     s.driver.close()
     p.driver.close()
+
+
+def pololu_packets(wire: bytes) -> list[tuple[int, int, bytes]]:
+    """Parse a Maestro's Pololu-protocol stream as the Maestro does: ``AA dev cmd data...``
+    with each command's number of data bytes. A packet cut short by the next command byte is a
+    serial protocol error on the board (its error bit 4; every servo then goes to its home
+    position, factory "off": Pololu's user's guide, "Errors"): an assertion here."""
+    ndata = {0x04: 3, 0x07: 3, 0x10: 1}  # Set Target, Set Speed, Get Position (MSB cleared)
+    out, i = [], 0
+    while i < len(wire):
+        assert wire[i] == 0xAA, f"byte {i}: {wire[i]:#04x} starts no Pololu packet"
+        body = wire[i + 1:i + 3 + ndata.get(wire[i + 2] if i + 2 < len(wire) else -1, 0)]
+        bad = next((k for k, b in enumerate(body) if b & 0x80), None)
+        assert bad is None, f"packet at byte {i} cut by a command byte {body[bad]:#04x} (serial protocol error)"
+        assert body[1] in ndata and len(body) == 2 + ndata[body[1]], f"packet at byte {i} incomplete: {body.hex()}"
+        out.append((body[0], body[1], bytes(body[2:])))
+        i += 1 + len(body)
+    return out
+
+
+def test_the_pololu_protocol_stream_has_no_packet_a_maestro_would_flag():
+    """protocol = "pololu": a lone 0xAA went out at every open (for a UART in detect-baud mode),
+    and the next packet's own 0xAA cut it short, a serial protocol error by the Maestro's
+    rules, which sends every servo to its home position (limp by default) at each connect and
+    reconnect and keeps its red error LED on. The first byte of the first packet is an 0xAA
+    (the guide: the baud indication byte can be a Pololu command's first byte), and the stream
+    of start, targets, e-stop, clear and a reconnect parses whole."""
+    ch = [one_channel("maestro", 0, 1500.0, "us", 1000, 2000), one_channel("maestro", 3, 1500.0, "us", 1000, 2000)]
+    s = hw_sink("maestro", chans=ch, protocol="pololu", rate_hz=50)
+    wire = b""
+    t = 0.0
+    for k in range(40):
+        if k == 10:
+            s.latch.trip("test")
+        if k == 15:
+            s.latch.clear()
+        if k == 25:  # a reconnect on a new loop:// (the board keeps its state meanwhile)
+            wire += drain(s)
+            s.driver.close()
+            s.connected = False
+        s.submit(make_pose(np.full((24, 3), 0.3)))
+        s._tick(t)
+        t += 0.02
+    wire += drain(s)
+    s.driver.close()
+    pk = pololu_packets(wire)
+    assert wire[0] == 0xAA and pk[0] == (12, 0x07, bytes([0, 1, 0]))  # Set Speed first
+    assert {c for _, c, _ in pk} == {0x04, 0x07} and {d for d, _, _ in pk} == {12}
+    assert sum(1 for _, c, d in pk if c == 0x04 and d[1:] == b"\0\0") == 2  # the e-stop's targets 0
 
 
 # ------------------------------------------- the doc vectors, from the sinks

@@ -560,10 +560,11 @@ class MaestroDriver(Driver):
             raise SafetyError(f"maestro targets {q.tolist()} (quarter-us) below {maestro.MIN_QUARTER_US}")
         return maestro.encode_targets(self.cfg.protocol or "compact", self.index, q, self.cfg.device_number)
 
-    def open(self):
-        super().open()
-        if (self.cfg.protocol or "compact") == "pololu":
-            self.link.write(bytes([maestro.POLOLU_START]))  # lets a UART in auto-baud mode lock on
+    # (no lone 0xAA at open for a UART in "detect baud rate" mode: with protocol = "pololu" the
+    # first byte after every open is the 0xAA of a whole packet, enable's Set Speed or the
+    # safe-off's targets, which the guide lets be the baud indication byte. A lone one was cut
+    # short by the next packet's 0xAA: a serial protocol error, every servo sent to its home
+    # position, factory "off", at each connect and reconnect)
 
     def enable(self):
         """Set Speed per channel from max_speed: the Maestro then limits the slew itself as well
