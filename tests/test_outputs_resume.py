@@ -276,6 +276,25 @@ def test_a_maestro_that_answers_nothing_is_named_with_its_serial_mode(caplog):
 
 
 @needs_pty
+def test_a_maestro_that_ignores_the_pololu_protocol_s_device_number_is_named(caplog):
+    """protocol = "pololu": a Maestro whose device number is not the output's device_number
+    ignores every packet (the Pololu protocol's daisy chain); the hint names the number sent."""
+    master, slave = os.openpty()  # nothing answers on the other end
+    cfg = OutputConfig(kind="maestro", port=os.ttyname(slave), channels=channels("maestro", 2), protocol="pololu",
+                       device_number=7)
+    s = sink_for(cfg)
+    try:
+        with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+            s._tick(0.0)
+        assert "the Maestro answered nothing" in caplog.text
+        assert "device_number = 7" in caplog.text
+    finally:
+        s.driver.close()
+        os.close(master)
+        os.close(slave)
+
+
+@needs_pty
 def test_a_maestro_limp_after_the_estop_is_no_warning_at_the_clear(caplog):
     """After the safe-off (targets 0) the Maestro reports 0, no pulses, at the clear's read:
     that is what the e-stop did, said at info, not a warning at every clear."""

@@ -590,7 +590,9 @@ class MaestroDriver(Driver):
         out = np.full(len(self.index), np.nan)
         self.limp = np.zeros(len(self.index), dtype=bool)
         # not a byte back: the Maestro takes no command there either (its targets move nothing)
-        self.silence_hint = None if reply or self.link.loopback else MAESTRO_SILENT
+        self.silence_hint = None if reply or self.link.loopback else MAESTRO_SILENT + (
+            f"; with protocol = \"pololu\" its device number (Serial Settings) must be device_number = "
+            f"{self.cfg.device_number}: a Maestro of another number ignores every packet" if proto == "pololu" else "")
         if len(reply) == n:
             q = np.frombuffer(reply, dtype="<u2").astype(np.float64)
             out = np.where(q > 0, q / 4.0, np.nan)
