@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.daemon.config import Config, load_config, validate_dict
+from mocapd.daemon.config import HARDWARE_KINDS, Config, load_config, validate_dict
 from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.daemon.pipeline import Components, FrameResult, Pipeline, default_components
 from mocapd.daemon.writable import (
@@ -666,6 +666,12 @@ def main(args) -> int:
     names = args.names.split(",") if args.names else None
     cfg = replay_config(args.inputs, base, realtime=args.realtime, names=names, outputs=not args.no_outputs)
     _check_not_a_file_output(cfg, {"--out-poses": args.out_poses, "--out-recording": args.out_recording})
+    hw = [o.sink_name for o in cfg.outputs if o.enabled and o.kind in HARDWARE_KINDS]
+    if hw and not args.realtime:  # (a sink ticks at its rate_hz and takes the newest pose)
+        log.warning("replay --fast: the hardware output(s) %s get the poses at the pipeline's pace, not the "
+                    "recording's (faster or slower than they happened, slew-limited; poses further apart than "
+                    "watchdog_s hold and ease to neutral): --realtime plays the take to them at its speed",
+                    ", ".join(hw))  # fmt: skip
     calib = None
     if args.calib:
         calib = load_calibration_any(args.calib)

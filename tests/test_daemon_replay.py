@@ -521,6 +521,40 @@ def test_replay_takes_the_configs_rig_calibration_when_none_is_given(tmp_path, m
         assert got["cam01"].size_wh == want["cam01"].size_wh
 
 
+@pytest.mark.parametrize("pace", ["--fast", "--realtime"])
+def test_a_fast_replay_to_hardware_outputs_says_they_get_the_pipelines_pace(tmp_path, monkeypatch, caplog, pace):
+    """`mocapd replay -c maestro.toml take.mp4` (--fast, the default) hands the servos the poses
+    as fast (or as slowly) as the pipeline runs, not at the take's speed: a motion played 3x too
+    fast, slew-limited, or poses further apart than the watchdog (hold, ease to neutral). Said
+    at the start, naming the outputs and --realtime; with --realtime nothing to say."""
+    import logging
+
+    import mocapd.daemon.replay as rp
+    from mocapd.daemon.cli import main
+
+    vid = tmp_path / "cam01.mp4"
+    vid.write_bytes(b"")
+    (tmp_path / "m.toml").write_text(
+        '[[outputs]]\nkind = "maestro"\nname = "humanoid"\nport = "loop://"\n[[outputs.channels]]\nname = "a"\n'
+        'index = 0\njoint = "l_elbow"\nunit = "us"\nneutral = 1500.0\nmin = 1000.0\nmax = 2000.0\n'
+        'max_speed = 800.0\n')
+
+    class Stop(Exception):
+        pass
+
+    def fake_run(cfg, **kw):
+        raise Stop
+
+    monkeypatch.setattr(rp, "run_replay", fake_run)
+    with caplog.at_level(logging.WARNING, logger="mocapd.daemon.replay"), pytest.raises(Stop):
+        main(["replay", str(vid), "-c", str(tmp_path / "m.toml"), "--out-poses", str(tmp_path / "p.npz"), pace])
+    said = [r.getMessage() for r in caplog.records if "hardware output" in r.getMessage()]
+    if pace == "--fast":
+        assert len(said) == 1 and "humanoid" in said[0] and "--realtime" in said[0]
+    else:
+        assert said == []
+
+
 @pytest.mark.parametrize("fault", ["RuntimeError", "DeviceIOError"])
 def test_a_file_that_fails_mid_read_ends_its_camera_instead_of_replaying_again(tmp_path, monkeypatch, fault):
     """A read that raises on a file source (retry_open false) closed and reopened it, so it
