@@ -926,6 +926,19 @@ def test_a_serial_port_another_sink_holds_is_refused_and_retried_not_shared():
     assert la.connected and lb.connected
 
 
+@pytest.mark.parametrize("kind", ["maestro", "dynamixel"])
+def test_on_loop_nothing_is_read_back_and_nothing_is_warned(kind, caplog):
+    """loop:// is a wire with no device on it: no position read goes out (its echo would be
+    read as the reply) and the sink starts as a kind without feedback does, from neutral, with
+    no "no valid position" warning at every connect (docs/outputs.md, "Resuming")."""
+    s = hw_sink(kind, 2)
+    with caplog.at_level(logging.INFO, logger="mocapd.daemon.sinks"):
+        s._tick(0.0)
+    assert s.connected and s.stats()["positions_read"] == 0
+    assert "position" not in caplog.text
+    s.driver.close()
+
+
 def test_a_port_the_user_may_not_open_says_how_to_get_access(monkeypatch):
     """/dev/ttyACM0 and /dev/ttyUSB0 belong to group dialout (0660): a user not in it gets
     EACCES from open(2), retried for ever. The fault says what grants access. (The refusal is

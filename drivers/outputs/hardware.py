@@ -527,7 +527,7 @@ class Driver:
         """Where the actuators are, in command units (C,), read from the device after
         :meth:`enable`: NaN for a channel that gave no reading it can vouch for (no reply, a
         partial or corrupt one, "no position": then flagged in :attr:`limp`); None for a kind
-        that cannot report positions. The sink validates the values and resumes from them (else
+        that cannot report positions, and on ``loop://``, where no device answers. The sink validates the values and resumes from them (else
         from its last command)."""
         return None
 
@@ -582,6 +582,8 @@ class MaestroDriver(Driver):
         included), two bytes each, in quarter-us. 0 is no pulses (the factory start-up, or after
         the safe-off): no position. A reply short of two bytes a channel is not used at all
         (which bytes belong to which channel is then unknown)."""
+        if self.link.loopback:  # no device answers on loop://: a kind without feedback there
+            return None
         proto = self.cfg.protocol or "compact"
         ask = b"".join(maestro.get_position(int(c), proto, self.cfg.device_number) for c in self.index)
         n = 2 * len(self.index)
@@ -590,7 +592,7 @@ class MaestroDriver(Driver):
         out = np.full(len(self.index), np.nan)
         self.limp = np.zeros(len(self.index), dtype=bool)
         # not a byte back: the Maestro takes no command there either (its targets move nothing)
-        self.silence_hint = None if reply or self.link.loopback else MAESTRO_SILENT + (
+        self.silence_hint = None if reply else MAESTRO_SILENT + (
             f"; with protocol = \"pololu\" its device number (Serial Settings) must be device_number = "
             f"{self.cfg.device_number}: a Maestro of another number ignores every packet" if proto == "pololu" else "")
         if len(reply) == n:
@@ -710,8 +712,10 @@ class DynamixelDriver(Driver):
     def read_positions(self):
         """Sync Read of Present Position (X series 132, 4 bytes, signed counts). A servo that
         does not answer, answers with a status error, a bad CRC or the wrong length: NaN."""
+        if self.link.loopback:  # no device answers on loop://: a kind without feedback there
+            return None
         got = self._sync_read(PRESENT_POSITION_ADDRESS, 4)
-        self.silence_hint = None if got or self.link.loopback else (
+        self.silence_hint = None if got else (
             f"no servo answered: check the ids, the baud rate (baudrate {self.baudrate}; the servos' factory "
             "setting is 57600), the wiring and the servos' power")
         per_unit = {"deg": 360.0, "rad": 2 * math.pi, "turns": 1.0}
