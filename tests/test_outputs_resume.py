@@ -19,7 +19,7 @@ import pytest
 
 from mocapd.daemon.config import OutputConfig
 from mocapd.daemon.sinks import HardwareSink
-from mocapd.drivers.outputs import cubemars, odrive
+from mocapd.drivers.outputs import cubemars, dynamixel, odrive
 from mocapd.drivers.outputs.hardware import make_driver
 from mocapd.drivers.outputs.retarget import Retargeter
 
@@ -119,6 +119,58 @@ def test_after_an_estop_clear_a_dynamixel_resumes_from_where_it_sagged(dxl):
         assert dxl.position_reads == 2
     finally:
         s._shutdown(0.05)
+
+
+@needs_pty
+@pytest.mark.parametrize("when", ["connect", "estop-clear"])
+def test_torque_comes_on_where_the_servo_is_not_at_its_old_goal(when):
+    """A servo whose torque comes on drives to its Goal Position register: for one left at an old
+    goal (the last command before the e-stop, or before mocapd last stopped: the register
+    keeps it while powered) and pushed elsewhere since, that was a jump at the full Profile
+    Velocity before the sink's ramp could begin (and the read that followed took the old goal
+    as the start). Goal Position is written where the servo is first, then the torque comes
+    on: the servo stays where it was. (The fake goes to its goal at once when its torque comes
+    on, the worst a firmware may do.)"""
+    from test_outputs_dxl_status import FakeServoBus
+
+    class ToGoalAtTorqueOn(FakeServoBus):
+        def __init__(self, ids):
+            self.goal_reg = dict.fromkeys(ids, 2048)
+            self.jumps: list[tuple[int, int, int]] = []  # (id, from, to) at a torque-on
+            super().__init__(ids)
+
+        def _handle(self, inst, p):
+            was = dict(self.torque)
+            if inst == dynamixel.SYNC_WRITE and int.from_bytes(p[:2], "little") == 116:
+                for k in range(4, len(p), 5):
+                    if p[k] in self.goal_reg:
+                        self.goal_reg[p[k]] = int.from_bytes(p[k + 1:k + 5], "little", signed=True)
+            super()._handle(inst, p)
+            for i in self.ids:
+                if self.torque[i] and not was[i] and self.present[i] != self.goal_reg[i]:
+                    self.jumps.append((i, self.present[i], self.goal_reg[i]))
+                    self.present[i] = self.goal_reg[i]
+
+    bus = ToGoalAtTorqueOn([1, 2, 3])
+    bus.goal_reg[2] = 3000  # (connect: a goal left from an earlier run)
+    s = dxl_sink(bus)
+    try:
+        t = 0.0
+        if when == "estop-clear":
+            t = track(s, 100, 0.01)
+            s.latch.trip("test")
+            s._tick(t)
+            assert wait_for(lambda: set(bus.torque.values()) == {0})
+            s.latch.clear()
+        bus.present[2] = 2276  # pushed there with its torque off
+        s.submit(BENT)
+        s._tick(t + 0.01)
+        assert wait_for(lambda: set(bus.torque.values()) == {1})
+        assert bus.jumps == []
+        assert bus.present[2] == 2276 and s.safety.output[1] == pytest.approx(deg(2276))
+    finally:
+        s._shutdown(0.05)
+        bus.close()
 
 
 @needs_pty

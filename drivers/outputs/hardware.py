@@ -7,7 +7,7 @@ and knows its kind's start / safe-off sequences:
 | --------- | ----- | --------------------------------------- | ---------------------------- |
 | maestro   | us    | Set Speed from max_speed                | target 0 = no pulses (limp)  |
 | ssc32     | us    | —                                       | ``#<ch>P0`` (pulses off)     |
-| dynamixel | deg/rad/turns | Profile Velocity, Torque Enable = 1 | Sync Write Torque Enable = 0 |
+| dynamixel | deg/rad/turns | Profile Velocity, Goal = Present, Torque Enable = 1 | Sync Write Torque Enable = 0 |
 | odrive    | turns | Set_Axis_State CLOSED_LOOP (8)          | Set_Axis_State IDLE (1)      |
 | cubemars  | rad   | enter MIT motor mode                    | exit motor mode              |
 | dbc       | any   | —                                       | — (last safe value stays)    |
@@ -657,6 +657,7 @@ class DynamixelDriver(Driver):
     def __init__(self, cfg, config_dir=None):
         super().__init__(cfg, config_dir)
         self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
+        self._present: dict[int, int] | None = None
 
     def _counts(self, commands) -> np.ndarray:
         per_unit = {"deg": 1 / 360.0, "rad": 1 / (2 * math.pi), "turns": 1.0}
@@ -671,7 +672,15 @@ class DynamixelDriver(Driver):
                                              self.cfg.goal_address)
 
     def enable(self):
-        """Profile Velocity from max_speed (on-device speed limit), then Torque Enable."""
+        """Profile Velocity from max_speed (on-device speed limit), Goal Position where each servo
+        is, then Torque Enable. A servo whose torque comes on drives to its Goal Position register,
+        which holds the last goal it was sent (before an e-stop, or before mocapd last stopped)
+        for as long as it is powered: pushed or sagged elsewhere since, it jumped back at the full
+        Profile Velocity before the sink's ramp began, and the read after it took the old goal for
+        the start. So Present Position is read first (:meth:`read_positions` then gives that
+        reading: where the servo stays) and written as the goal of every servo that gave one
+        within the turn; a servo that gave none goes to its register's goal, as before."""
+        self._present = None if self.link.loopback else self._read_present()
         if self.cfg.profile_velocity_address >= 0:  # -1: a series without it
             per_s = {"deg": 1.0, "rad": 180.0 / math.pi, "turns": 360.0}
             # X series: 0.229 rpm per unit = 1.374 deg/s; 0 would mean "no limit", so at least 1;
@@ -680,6 +689,9 @@ class DynamixelDriver(Driver):
                    for i, c in zip(self.index, self.channels, strict=True)}
             self.link.write(dynamixel.sync_write(self.cfg.profile_velocity_address, 4,
                                                  {i: v.to_bytes(4, "little") for i, v in vel.items()}))
+        hold = {i: c for i, c in (self._present or {}).items() if 0 <= c < self.cfg.counts_per_turn}
+        if hold:
+            self.link.write(dynamixel.sync_goal_positions(hold, self.cfg.goal_address))
         self.link.write(dynamixel.sync_torque(self.index.tolist(), True, self.cfg.torque_address))
 
     def safe_off(self):
@@ -708,23 +720,29 @@ class DynamixelDriver(Driver):
     def open(self):
         super().open()
         self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
+        self._present: dict[int, int] | None = None  # what enable() read, for read_positions
 
     def read_positions(self):
-        """Sync Read of Present Position (X series 132, 4 bytes, signed counts). A servo that
-        does not answer, answers with a status error, a bad CRC or the wrong length: NaN."""
+        """Present Position (X series 132, 4 bytes, signed counts), as read by :meth:`enable` just
+        before the torque came on (read now when enable read none). A servo that did not answer,
+        answered with a status error, a bad CRC or the wrong length: NaN."""
         if self.link.loopback:  # no device answers on loop://: a kind without feedback there
             return None
+        got, self._present = self._present, None
+        if got is None:
+            got = self._read_present()
+        per_unit = {"deg": 360.0, "rad": 2 * math.pi, "turns": 1.0}
+        return np.array([got[i] / self.cfg.counts_per_turn * per_unit[c.unit] if i in got else np.nan
+                         for i, c in zip(self.index.tolist(), self.channels, strict=True)], dtype=np.float64)
+
+    def _read_present(self) -> dict[int, int]:
+        """Sync Read of Present Position: {id: counts} of the servos that answered it well."""
         got = self._sync_read(PRESENT_POSITION_ADDRESS, 4)
         self.silence_hint = None if got else (
             f"no servo answered: check the ids, the baud rate (baudrate {self.baudrate}; the servos' factory "
             "setting is 57600), the wiring and the servos' power")
-        per_unit = {"deg": 360.0, "rad": 2 * math.pi, "turns": 1.0}
-        out = np.full(len(self.index), np.nan)
-        for k, (i, c) in enumerate(zip(self.index.tolist(), self.channels, strict=True)):
-            err, data = got.get(i, (None, b""))
-            if err is not None and not err & 0x7F and len(data) == 4:
-                out[k] = int.from_bytes(data, "little", signed=True) / self.cfg.counts_per_turn * per_unit[c.unit]
-        return out
+        return {i: int.from_bytes(data, "little", signed=True) for i, (err, data) in got.items()
+                if not err & 0x7F and len(data) == 4}
 
     def _sync_read(self, address: int, length: int) -> dict[int, tuple[int, bytes]]:
         """Sync Read of ``length`` bytes at ``address`` from every servo: {id: (error, data)} of
