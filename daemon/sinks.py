@@ -25,6 +25,7 @@ import numpy as np
 from mocapd.daemon.config import FILE_OUTPUT_KINDS, command_range, numbered_name, output_file
 from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, SafetyError
 from mocapd.drivers.outputs.safety import EstopLatch, SafetyLayer, check_wire
+from mocapd.drivers.outputs.skeleton import to_yup
 from mocapd.fitting.types import BodyPose
 
 log = logging.getLogger(__name__)
@@ -461,7 +462,10 @@ class HardwareSink(Sink):
         pose = self._pop_latest()
         if pose is not None:
             try:
-                cmds = self.retarget.commands(pose.pose_aa) if pose.is_finite() else np.full(len(self.retarget), np.nan)
+                # (in y up: a camera-frame pose's root has the camera's 180 deg about x in it, which a
+                # pelvis channel read as the body's orientation; the local joints' are the same)
+                cmds = (self.retarget.commands(to_yup(pose)[0]) if pose.is_finite()
+                        else np.full(len(self.retarget), np.nan))
                 self.safety.update(cmds, pose.tracking, now)
                 self.processed += 1
             except Exception as e:  # a fault on one pose costs that pose: the safety layer sees no

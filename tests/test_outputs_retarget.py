@@ -96,3 +96,40 @@ def test_quaternion_swing_twist_equals_the_library_split():
     np.testing.assert_allclose(ang, ang2, atol=1e-9)
     np.testing.assert_allclose(rot.rotvec_to_rotmat(swing), sR, atol=1e-9)
     assert np.abs(np.sum(swing * axes, axis=1)).max() < 1e-9  # the swing is perpendicular to the axis
+
+
+@pytest.mark.parametrize("frame", ["world", "camera:cam0"])
+def test_a_pelvis_channel_reads_the_body_s_yaw_in_a_camera_frame_too(frame):
+    """A channel on the pelvis (a turntable following the body's yaw) reads the global
+    orientation, which in a camera frame (one uncalibrated view: OpenCV, y down) has the camera's
+    180 degrees about x in it: the yaw of a person turned 30 degrees read ~150 (euler_y in yxz),
+    and the turntable went to its limit. The hardware sink turns a camera-frame pose to y up
+    first, as the VMC/BVH/AMASS outputs do; the local joints' channels are unchanged."""
+    import sys
+    from pathlib import Path
+
+    from mocapd.daemon.config import OutputConfig
+    from mocapd.daemon.sinks import HardwareSink
+    from mocapd.drivers.outputs.hardware import make_driver
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from outputs_common import make_pose
+
+    chans = [ChannelConfig(name="turntable", index=1, joint="pelvis", angle="euler_y", euler_order="yxz", unit="deg",
+                           offset=180.0, neutral=180.0, min=90.0, max=270.0, max_speed=1e4),
+             ChannelConfig(name="elbow", index=2, joint="l_elbow", angle="euler_y", unit="deg", offset=180.0,
+                           neutral=180.0, min=90.0, max=270.0, max_speed=1e4)]
+    cfg = OutputConfig(kind="dynamixel", port="loop://", channels=chans, status_period_s=0, ramp_s=0.1)
+    s = HardwareSink(cfg, make_driver(cfg), Retargeter(chans))
+    aa = np.zeros((24, 3))
+    yup = Rotation.from_euler("y", 30, degrees=True)
+    cam = Rotation.from_matrix(np.diag([1.0, -1.0, -1.0])) * yup if frame != "world" else yup
+    aa[0] = cam.as_rotvec()
+    aa[SMPL_JOINTS.index("l_elbow")] = [0.0, -0.5, 0.0]
+    t = 0.0
+    for _ in range(40):
+        s.submit(make_pose(aa, frame=frame))
+        s._tick(t)
+        t += 0.01
+    assert s.last_command == pytest.approx([210.0, 180.0 - math.degrees(0.5)], abs=1e-6)
+    s.driver.close()
