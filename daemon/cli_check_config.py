@@ -37,6 +37,9 @@ def main(args) -> int:
                 print(str(e), file=sys.stderr)
             continue
         print(f"{f}: ok (for mocapd replay -c)" if replay else f"{f}: ok")
-        for note in [] if replay else live_notes(cfg):  # valid, but not what a live rig wants
+        from mocapd.drivers.outputs.hardware import budget_notes
+
+        # valid, but not what a live rig wants; a rig that does not fit its link (replay drives it too)
+        for note in ([] if replay else live_notes(cfg)) + budget_notes(cfg.outputs):
             print(f"{f}: note: {note}", file=sys.stderr)
     return 1 if bad else 0

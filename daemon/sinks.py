@@ -298,8 +298,9 @@ class HardwareSink(Sink):
         b = driver.budget()
         self.budget = b
         if not b.fits:
-            log.warning("output %s does not fit its link: %s (lower rate_hz or channels, or raise baudrate)",
-                        self.name, b.line())
+            from mocapd.drivers.outputs.hardware import does_not_fit
+
+            log.warning("%s", does_not_fit(self.name, b))
 
     # the safety layer shares the sink's latch; a fan-out swaps in its shared one
     @property

@@ -2,6 +2,7 @@
 
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -120,3 +121,24 @@ def test_can_dbc_head_example_sends_its_angles_in_the_shipped_dbc():
         s._shutdown(0.1)
     finally:
         bus.shutdown()
+
+
+def test_check_config_notes_a_rig_that_does_not_fit_its_link(tmp_path, capsys):
+    """An SSC-32 at its factory 9600 baud commanded at the default 100 Hz: every frame takes
+    longer on the wire than a tick (the sink warns when it opens, and ticks are skipped), yet
+    check-config said "ok" and nothing more. It says so as a note (still valid: exit 0), with
+    the budget line and what to change; the shipped rigs fit theirs."""
+    from mocapd.daemon import cli_check_config
+
+    chans = "".join(f'[[outputs.channels]]\nname = "c{i}"\nindex = {i}\njoint = "l_elbow"\nunit = "us"\n'
+                    "neutral = 1500.0\nmin = 1000.0\nmax = 2000.0\nmax_speed = 800.0\n" for i in range(3))
+    p = tmp_path / "ssc.toml"
+    p.write_text('[[cameras]]\nname = "cam0"\nkind = "fake"\n[[outputs]]\nkind = "ssc32"\nport = "/dev/ttyUSB0"\n'
+                 + chans)
+    assert cli_check_config.main(SimpleNamespace(file=[str(p)], replay=False)) == 0
+    err = capsys.readouterr().err
+    assert "note: output ssc32 does not fit its link: ssc32: 3 ch at 100 Hz" in err and "9600 bit/s" in err
+    assert "rate_hz" in err and "baudrate" in err
+    files = [str(EX / f"{n}.toml") for n in ("maestro_humanoid", "dynamixel_arm")]
+    assert cli_check_config.main(SimpleNamespace(file=files, replay=False)) == 0
+    assert "does not fit" not in capsys.readouterr().err

@@ -417,6 +417,27 @@ class Budget:
                 f"-> {100 * self.utilisation:.0f}% of {self.link_bps} bit/s")
 
 
+def does_not_fit(name: str, b: Budget) -> str:
+    """What the sink (at open) and check-config (a note) say of a rig that does not fit its link."""
+    return f"output {name} does not fit its link: {b.line()} (lower rate_hz or channels, or raise baudrate)"
+
+
+def budget_notes(outputs) -> list[str]:
+    """:func:`does_not_fit` for each enabled hardware output of ``outputs`` (OutputConfig,
+    validated) whose command frames need more than its link carries at its rate_hz."""
+    notes = []
+    for o in outputs:
+        if not o.enabled or o.kind not in DRIVERS:
+            continue
+        try:
+            b = make_driver(o).budget()
+        except Exception:  # noqa: BLE001 - what the driver refuses is the config check's problem
+            continue
+        if not b.fits:
+            notes.append(does_not_fit(o.sink_name, b))
+    return notes
+
+
 def link_budget(kind: str, frame_units: int, channels: int, rate_hz: float, link_bps: int) -> Budget:
     if kind in ("odrive", "cubemars", "dbc"):
         bits_per_s = frame_units * rate_hz
