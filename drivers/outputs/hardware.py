@@ -548,8 +548,8 @@ class Driver:
         """Where the actuators are, in command units (C,), read from the device after
         :meth:`enable`: NaN for a channel that gave no reading it can vouch for (no reply, a
         partial or corrupt one, "no position": then flagged in :attr:`limp`); None for a kind
-        that cannot report positions, and on ``loop://``, where no device answers. The sink validates the values and resumes from them (else
-        from its last command)."""
+        that cannot report positions, and on ``loop://``, where no device answers. The sink
+        validates the values and resumes from them (else from its last command)."""
         return None
 
     def poll_status(self, now: float) -> None:
