@@ -201,6 +201,9 @@ def test_hardware_error_is_reported_and_retried_until_the_servo_is_rebooted(bus)
 
 
 def test_a_silent_servo_is_a_fault_after_status_misses_reads(bus):
+    """... and the fault names what to check, a Status Return Level of 0 too (such a servo answers
+    no read: every status read faulted and reconnected the chain, for ever) with the key that
+    stops the reads."""
     bus.silent.add(3)
     s = sink_on(bus, status_misses=3)
     try:
@@ -208,6 +211,7 @@ def test_a_silent_servo_is_a_fault_after_status_misses_reads(bus):
         assert s.stats()["errors"] == 0
         run(s, 0.9, 0.3)  # the third
         assert "Dynamixel id 3: no status reply to 3 reads in a row" in s.last_error
+        assert "Status Return Level" in s.last_error and "status_period_s = 0" in s.last_error
     finally:
         s._shutdown(0.1)
 

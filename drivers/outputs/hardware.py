@@ -761,7 +761,8 @@ class DynamixelDriver(Driver):
         got = self._sync_read(PRESENT_POSITION_ADDRESS, 4)
         self.silence_hint = None if got else (
             f"no servo answered: check the ids, the baud rate (baudrate {self.baudrate}; the servos' factory "
-            "setting is 57600), the wiring and the servos' power")
+            "setting is 57600), Protocol 2.0, the wiring and the servos' power (a Status Return Level of 0 "
+            "answers no read)")
         return {i: int.from_bytes(data, "little", signed=True) for i, (err, data) in got.items()
                 if not err & 0x7F and len(data) == 4}
 
@@ -817,7 +818,8 @@ class DynamixelDriver(Driver):
                 self._misses[i] += 1
                 if self._misses[i] >= self.cfg.status_misses:
                     raise DeviceIOError(f"Dynamixel id {i}: no status reply to {self._misses[i]} reads in a row "
-                                        "(id, baud rate, wiring or power)")
+                                        "(id, baud rate, wiring or power; a servo whose Status Return Level is 0 "
+                                        "answers no read: status_period_s = 0 stops these reads)")
                 continue
             self._misses[i] = 0
             err, data = got[i]
