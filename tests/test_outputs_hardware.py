@@ -939,6 +939,46 @@ def test_on_loop_nothing_is_read_back_and_nothing_is_warned(kind, caplog):
     s.driver.close()
 
 
+def test_a_port_that_vanishes_mid_run_says_the_device_is_gone_and_comes_back():
+    """The adapter unplugged mid-run (a pty whose other end closes: EIO, as a USB tty that
+    disappears): the fault says the device is gone, not only "out_waiting failed: OSError(5,
+    'Input/output error')"; a port of the same name that comes back is reconnected."""
+    import os
+    import tty
+
+    link_dir = Path(os.environ.get("TMPDIR", "/tmp"))
+    link = link_dir / f"mocapd-test-tty-{os.getpid()}"
+
+    def plug():
+        m, sl = os.openpty()
+        tty.setraw(m)
+        if link.is_symlink():
+            link.unlink()
+        link.symlink_to(os.ttyname(sl))
+        return m, sl
+
+    m, sl = plug()
+    try:
+        s = hw_sink("maestro", chans=[one_channel("maestro", 2, 1500.0, "us", 1000, 2000)], port=str(link))
+        s._tick(0.0)
+        assert s.connected
+        os.close(m)
+        os.close(sl)
+        s._tick(0.02)
+        assert not s.connected and "device is gone" in s.last_error and "unplugged" in s.last_error
+        m, sl = plug()
+        s._tick(1.0)
+        assert s.connected, s.last_error
+        s.driver.close()
+    finally:
+        for fd in (m, sl):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        link.unlink(missing_ok=True)
+
+
 def test_a_port_the_user_may_not_open_says_how_to_get_access(monkeypatch):
     """/dev/ttyACM0 and /dev/ttyUSB0 belong to group dialout (0660): a user not in it gets
     EACCES from open(2), retried for ever. The fault says what grants access. (The refusal is

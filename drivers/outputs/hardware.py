@@ -109,7 +109,7 @@ class SerialLink:
         except DeviceIOError:
             raise
         except Exception as e:  # SerialException, OSError, loop:// queue.Full: all mean "port gone/stuck"
-            raise DeviceIOError(f"serial port {self.url}: write failed: {e!r}") from e
+            raise DeviceIOError(f"serial port {self.url}: write failed: {_fault(e)}") from e
         self.bytes_sent += len(data)
 
     def _write_fd(self, data: bytes) -> int:
@@ -156,7 +156,7 @@ class SerialLink:
         try:
             return int(self.serial.out_waiting)
         except Exception as e:
-            raise DeviceIOError(f"serial port {self.url}: out_waiting failed: {e!r}") from e
+            raise DeviceIOError(f"serial port {self.url}: out_waiting failed: {_fault(e)}") from e
 
     def discard_queued(self) -> int:
         """Drop what is still queued to go out (pyserial's ``reset_output_buffer``: tcflush
@@ -187,7 +187,7 @@ class SerialLink:
             n = self.serial.in_waiting
             return self.serial.read(n) if n else b""
         except Exception as e:
-            raise DeviceIOError(f"serial port {self.url}: read failed: {e!r}") from e
+            raise DeviceIOError(f"serial port {self.url}: read failed: {_fault(e)}") from e
 
     def query(self, request: bytes, timeout: float, done) -> bytes:
         """Send ``request`` and collect the reply: what arrives until ``done(reply)`` says it is
@@ -239,6 +239,13 @@ class SerialLink:
         if t.is_alive():
             log.warning("serial port %s: closing waits for its queued output to drain (the adapter does not "
                         "take it); it goes on in the background", self.url)
+
+
+def _fault(e: Exception) -> str:
+    """A port's error as said in a fault: EIO, ENXIO, ENODEV (what a USB tty that disappeared, or
+    a pty whose other end closed, gives for every call) say that the device is gone."""
+    gone = getattr(e, "errno", None) in (errno.EIO, errno.ENXIO, errno.ENODEV)
+    return repr(e) + (" (the device is gone: unplugged or powered off? reconnected when it is back)" if gone else "")
 
 
 def _plain_posix_port(port) -> bool:
