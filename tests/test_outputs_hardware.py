@@ -939,15 +939,14 @@ def test_on_loop_nothing_is_read_back_and_nothing_is_warned(kind, caplog):
     s.driver.close()
 
 
-def test_a_port_that_vanishes_mid_run_says_the_device_is_gone_and_comes_back():
+def test_a_port_that_vanishes_mid_run_says_the_device_is_gone_and_comes_back(tmp_path):
     """The adapter unplugged mid-run (a pty whose other end closes: EIO, as a USB tty that
     disappears): the fault says the device is gone, not only "out_waiting failed: OSError(5,
     'Input/output error')"; a port of the same name that comes back is reconnected."""
     import os
     import tty
 
-    link_dir = Path(os.environ.get("TMPDIR", "/tmp"))
-    link = link_dir / f"mocapd-test-tty-{os.getpid()}"
+    link = tmp_path / "ttyACM-by-id"  # (a /dev/serial/by-id/... name: the same one comes back)
 
     def plug():
         m, sl = os.openpty()
