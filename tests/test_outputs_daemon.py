@@ -70,7 +70,10 @@ def test_pipeline_drives_a_maestro_on_loop_and_estop_stops_it():
         while len(frames) < 40 and time.monotonic() < end:
             time.sleep(0.02)
         assert len(frames) >= 40 and all(1000.0 <= f <= 2000.0 for f in frames)
-        assert max(frames) > 1500.0  # the fake fitter's pelvis pitch grows: the servo follows
+        # the servo follows the poses: the fake fitter's camera-frame root (about the identity there,
+        # a body upside down once turned to y up, as the sink reads a pelvis: its pitch past 180 deg)
+        # drives the channel off neutral, to its limit
+        assert min(frames) < 1500.0
         n = len(frames)
         pipe.estop()
         assert wait_until(lambda: 0.0 in frames[n:], 5)  # pulses off
