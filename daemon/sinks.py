@@ -25,6 +25,7 @@ import numpy as np
 from mocapd.daemon.config import FILE_OUTPUT_KINDS, command_range, numbered_name, output_file
 from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, SafetyError
 from mocapd.drivers.outputs.safety import EstopLatch, SafetyLayer, check_wire
+from mocapd.drivers.outputs.skeleton import to_yup
 from mocapd.fitting.types import BodyPose
 
 log = logging.getLogger(__name__)
@@ -297,8 +298,9 @@ class HardwareSink(Sink):
         b = driver.budget()
         self.budget = b
         if not b.fits:
-            log.warning("output %s does not fit its link: %s (lower rate_hz or channels, or raise baudrate)",
-                        self.name, b.line())
+            from mocapd.drivers.outputs.hardware import does_not_fit
+
+            log.warning("%s", does_not_fit(self.name, b))
 
     # the safety layer shares the sink's latch; a fan-out swaps in its shared one
     @property
@@ -396,9 +398,10 @@ class HardwareSink(Sink):
         if (~ok & ~limp).any():
             bad = ", ".join(f"{names[k]} ({'no reading' if not np.isfinite(pos[k]) else f'{pos[k]:g}'})"
                             for k in np.flatnonzero(~ok & ~limp))
+            hint = getattr(self.driver, "silence_hint", None)  # the device answered nothing at all
             self._run_log(None, ("no position", bad), logging.WARNING,
-                          "output %s: no valid position from %s: starting from the %s there", self.name, bad,
-                          fell_back)  # fmt: skip
+                          "output %s: no valid position from %s: starting from the %s there%s", self.name, bad,
+                          fell_back, f"; {hint}" if hint else "")  # fmt: skip
         out = np.where(ok, pos, base)
         lo, hi = self.retarget.lo, self.retarget.hi
         beyond = ok & ((out < lo) | (out > hi))
@@ -460,7 +463,10 @@ class HardwareSink(Sink):
         pose = self._pop_latest()
         if pose is not None:
             try:
-                cmds = self.retarget.commands(pose.pose_aa) if pose.is_finite() else np.full(len(self.retarget), np.nan)
+                # (in y up: a camera-frame pose's root has the camera's 180 deg about x in it, which a
+                # pelvis channel read as the body's orientation; the local joints' are the same)
+                cmds = (self.retarget.commands(to_yup(pose)[0]) if pose.is_finite()
+                        else np.full(len(self.retarget), np.nan))
                 self.safety.update(cmds, pose.tracking, now)
                 self.processed += 1
             except Exception as e:  # a fault on one pose costs that pose: the safety layer sees no

@@ -638,9 +638,58 @@ def test_maestro_set_speed_from_max_speed_matches_doc_vector():
     assert drain(s)[:4] == bytes.fromhex("87 05 0C 01")
     p = hw_sink("maestro", chans=[ch], protocol="pololu")
     p._tick(0.0)
-    assert drain(p)[:7] == bytes.fromhex("AA AA 0C 07 05 0C 01")  # auto-baud byte, then the Pololu form
+    assert drain(p)[:6] == bytes.fromhex("AA 0C 07 05 0C 01")  # the Pololu form (its 0xAA: the baud byte)
     s.driver.close()
     p.driver.close()
+
+
+def pololu_packets(wire: bytes) -> list[tuple[int, int, bytes]]:
+    """Parse a Maestro's Pololu-protocol stream as the Maestro does: ``AA dev cmd data...``
+    with each command's number of data bytes. A packet cut short by the next command byte is a
+    serial protocol error on the board (its error bit 4; every servo then goes to its home
+    position, factory "off": Pololu's user's guide, "Errors"): an assertion here."""
+    ndata = {0x04: 3, 0x07: 3, 0x10: 1}  # Set Target, Set Speed, Get Position (MSB cleared)
+    out, i = [], 0
+    while i < len(wire):
+        assert wire[i] == 0xAA, f"byte {i}: {wire[i]:#04x} starts no Pololu packet"
+        body = wire[i + 1:i + 3 + ndata.get(wire[i + 2] if i + 2 < len(wire) else -1, 0)]
+        bad = next((k for k, b in enumerate(body) if b & 0x80), None)
+        assert bad is None, f"packet at byte {i} cut by a command byte {body[bad]:#04x} (serial protocol error)"
+        assert body[1] in ndata and len(body) == 2 + ndata[body[1]], f"packet at byte {i} incomplete: {body.hex()}"
+        out.append((body[0], body[1], bytes(body[2:])))
+        i += 1 + len(body)
+    return out
+
+
+def test_the_pololu_protocol_stream_has_no_packet_a_maestro_would_flag():
+    """protocol = "pololu": a lone 0xAA went out at every open (for a UART in detect-baud mode),
+    and the next packet's own 0xAA cut it short, a serial protocol error by the Maestro's
+    rules, which sends every servo to its home position (limp by default) at each connect and
+    reconnect and keeps its red error LED on. The first byte of the first packet is an 0xAA
+    (the guide: the baud indication byte can be a Pololu command's first byte), and the stream
+    of start, targets, e-stop, clear and a reconnect parses whole."""
+    ch = [one_channel("maestro", 0, 1500.0, "us", 1000, 2000), one_channel("maestro", 3, 1500.0, "us", 1000, 2000)]
+    s = hw_sink("maestro", chans=ch, protocol="pololu", rate_hz=50)
+    wire = b""
+    t = 0.0
+    for k in range(40):
+        if k == 10:
+            s.latch.trip("test")
+        if k == 15:
+            s.latch.clear()
+        if k == 25:  # a reconnect on a new loop:// (the board keeps its state meanwhile)
+            wire += drain(s)
+            s.driver.close()
+            s.connected = False
+        s.submit(make_pose(np.full((24, 3), 0.3)))
+        s._tick(t)
+        t += 0.02
+    wire += drain(s)
+    s.driver.close()
+    pk = pololu_packets(wire)
+    assert wire[0] == 0xAA and pk[0] == (12, 0x07, bytes([0, 1, 0]))  # Set Speed first
+    assert {c for _, c, _ in pk} == {0x04, 0x07} and {d for d, _, _ in pk} == {12}
+    assert sum(1 for _, c, d in pk if c == 0x04 and d[1:] == b"\0\0") == 2  # the e-stop's targets 0
 
 
 # ------------------------------------------- the doc vectors, from the sinks
@@ -875,6 +924,88 @@ def test_a_serial_port_another_sink_holds_is_refused_and_retried_not_shared():
     la._tick(0.0)
     lb._tick(0.0)
     assert la.connected and lb.connected
+
+
+@pytest.mark.parametrize("kind", ["maestro", "dynamixel"])
+def test_on_loop_nothing_is_read_back_and_nothing_is_warned(kind, caplog):
+    """loop:// is a wire with no device on it: no position read goes out (its echo would be
+    read as the reply) and the sink starts as a kind without feedback does, from neutral, with
+    no "no valid position" warning at every connect (docs/outputs.md, "Resuming")."""
+    s = hw_sink(kind, 2)
+    with caplog.at_level(logging.INFO, logger="mocapd.daemon.sinks"):
+        s._tick(0.0)
+    assert s.connected and s.stats()["positions_read"] == 0
+    assert "position" not in caplog.text
+    s.driver.close()
+
+
+def test_a_port_that_vanishes_mid_run_says_the_device_is_gone_and_comes_back(tmp_path):
+    """The adapter unplugged mid-run (a pty whose other end closes: EIO, as a USB tty that
+    disappears): the fault says the device is gone, not only "out_waiting failed: OSError(5,
+    'Input/output error')"; a port of the same name that comes back is reconnected."""
+    import os
+    import tty
+
+    link = tmp_path / "ttyACM-by-id"  # (a /dev/serial/by-id/... name: the same one comes back)
+
+    def plug():
+        m, sl = os.openpty()
+        tty.setraw(m)
+        if link.is_symlink():
+            link.unlink()
+        link.symlink_to(os.ttyname(sl))
+        return m, sl
+
+    m, sl = plug()
+    try:
+        s = hw_sink("maestro", chans=[one_channel("maestro", 2, 1500.0, "us", 1000, 2000)], port=str(link))
+        s._tick(0.0)
+        assert s.connected
+        os.close(m)
+        os.close(sl)
+        s._tick(0.02)
+        assert not s.connected and "device is gone" in s.last_error and "unplugged" in s.last_error
+        m, sl = plug()
+        s._tick(1.0)
+        assert s.connected, s.last_error
+        s.driver.close()
+    finally:
+        for fd in (m, sl):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        link.unlink(missing_ok=True)
+
+
+def test_a_port_the_user_may_not_open_says_how_to_get_access(monkeypatch):
+    """/dev/ttyACM0 and /dev/ttyUSB0 belong to group dialout (0660): a user not in it gets
+    EACCES from open(2), retried for ever. The fault says what grants access. (The refusal is
+    made where pyserial opens the tty, so its own exception and message come through.)"""
+    import errno
+    import os
+
+    import serial.serialposix
+
+    master, slave = os.openpty()
+    port = os.ttyname(slave)
+    real_open = serial.serialposix.os.open
+
+    def refuse(path, *a, **kw):
+        if path == port:
+            raise PermissionError(errno.EACCES, "Permission denied", path)
+        return real_open(path, *a, **kw)
+
+    monkeypatch.setattr(serial.serialposix.os, "open", refuse)
+    try:
+        s = hw_sink("maestro", chans=[one_channel("maestro", 2, 1500.0, "us", 1000, 2000)], port=port)
+        s._tick(0.0)
+        assert not s.connected and s.errors == 1
+        assert "Permission denied" in s.last_error and port in s.last_error
+        assert "dialout" in s.last_error and "usermod" in s.last_error
+    finally:
+        os.close(master)
+        os.close(slave)
 
 
 def test_a_stop_during_the_back_off_still_sends_the_safe_off(request):

@@ -19,7 +19,7 @@ import pytest
 
 from mocapd.daemon.config import OutputConfig
 from mocapd.daemon.sinks import HardwareSink
-from mocapd.drivers.outputs import cubemars, odrive
+from mocapd.drivers.outputs import cubemars, dynamixel, odrive
 from mocapd.drivers.outputs.hardware import make_driver
 from mocapd.drivers.outputs.retarget import Retargeter
 
@@ -122,6 +122,58 @@ def test_after_an_estop_clear_a_dynamixel_resumes_from_where_it_sagged(dxl):
 
 
 @needs_pty
+@pytest.mark.parametrize("when", ["connect", "estop-clear"])
+def test_torque_comes_on_where_the_servo_is_not_at_its_old_goal(when):
+    """A servo whose torque comes on drives to its Goal Position register: for one left at an old
+    goal (the last command before the e-stop, or before mocapd last stopped: the register
+    keeps it while powered) and pushed elsewhere since, that was a jump at the full Profile
+    Velocity before the sink's ramp could begin (and the read that followed took the old goal
+    as the start). Goal Position is written where the servo is first, then the torque comes
+    on: the servo stays where it was. (The fake goes to its goal at once when its torque comes
+    on, the worst a firmware may do.)"""
+    from test_outputs_dxl_status import FakeServoBus
+
+    class ToGoalAtTorqueOn(FakeServoBus):
+        def __init__(self, ids):
+            self.goal_reg = dict.fromkeys(ids, 2048)
+            self.jumps: list[tuple[int, int, int]] = []  # (id, from, to) at a torque-on
+            super().__init__(ids)
+
+        def _handle(self, inst, p):
+            was = dict(self.torque)
+            if inst == dynamixel.SYNC_WRITE and int.from_bytes(p[:2], "little") == 116:
+                for k in range(4, len(p), 5):
+                    if p[k] in self.goal_reg:
+                        self.goal_reg[p[k]] = int.from_bytes(p[k + 1:k + 5], "little", signed=True)
+            super()._handle(inst, p)
+            for i in self.ids:
+                if self.torque[i] and not was[i] and self.present[i] != self.goal_reg[i]:
+                    self.jumps.append((i, self.present[i], self.goal_reg[i]))
+                    self.present[i] = self.goal_reg[i]
+
+    bus = ToGoalAtTorqueOn([1, 2, 3])
+    bus.goal_reg[2] = 3000  # (connect: a goal left from an earlier run)
+    s = dxl_sink(bus)
+    try:
+        t = 0.0
+        if when == "estop-clear":
+            t = track(s, 100, 0.01)
+            s.latch.trip("test")
+            s._tick(t)
+            assert wait_for(lambda: set(bus.torque.values()) == {0})
+            s.latch.clear()
+        bus.present[2] = 2276  # pushed there with its torque off
+        s.submit(BENT)
+        s._tick(t + 0.01)
+        assert wait_for(lambda: set(bus.torque.values()) == {1})
+        assert bus.jumps == []
+        assert bus.present[2] == 2276 and s.safety.output[1] == pytest.approx(deg(2276))
+    finally:
+        s._shutdown(0.05)
+        bus.close()
+
+
+@needs_pty
 def test_a_silent_or_impossible_dynamixel_reading_falls_back_with_a_warning(dxl, caplog):
     """Servo 3 silent, servo 1 reports -396 counts (outside the one turn of position mode): both
     start from neutral (first connect), servo 2 from its reading; the log names them."""
@@ -136,6 +188,22 @@ def test_a_silent_or_impossible_dynamixel_reading_falls_back_with_a_warning(dxl,
         msg = " ".join(r.getMessage() for r in caplog.records)
         assert "no valid position from ch0 (-34.8047), ch2 (no reading): starting from the neutral" in msg
         assert s.stats()["positions_read"] == 1
+    finally:
+        s._shutdown(0.05)
+
+
+@needs_pty
+def test_a_dynamixel_chain_that_answers_nothing_is_named_with_what_to_check(dxl, caplog):
+    """Not one servo answers the Present Position read (wrong baud rate, ids, wiring, power): the
+    warning says so and what to check, not only "no reading" per channel."""
+    dxl.silent.update({1, 2, 3})
+    s = dxl_sink(dxl)
+    try:
+        with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+            s._tick(0.0)
+        msg = " ".join(r.getMessage() for r in caplog.records)
+        assert "ch0 (no reading), ch1 (no reading), ch2 (no reading): starting from the neutral" in msg
+        assert "no servo answered" in msg and "baud rate" in msg and "57600" in msg
     finally:
         s._shutdown(0.05)
 
@@ -236,6 +304,46 @@ def test_a_maestro_without_a_position_starts_from_neutral(reply, request, caplog
     finally:
         s.driver.close()
         m.close()
+
+
+@needs_pty
+def test_a_maestro_that_answers_nothing_is_named_with_its_serial_mode(caplog):
+    """A Maestro in a UART serial mode ignores what comes on its USB command port (Pololu's user's
+    guide, "Serial Settings"), and the TTL port is no command port: Get Position gets no byte
+    back, and no target moves a servo. The warning says the Maestro answered nothing and what
+    to set, not only "no reading" per channel."""
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    m.reply = lambda ch, out: b""
+    s = maestro_sink(m.port)
+    try:
+        with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+            s._tick(0.0)
+        (msg,) = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+        assert msg.startswith("output maestro: no valid position from ch0 (no reading), ch1 (no reading): "
+                              "starting from the neutral there; the Maestro answered nothing")
+        assert "USB Dual Port" in msg and "command port" in msg and 'protocol = "pololu"' in msg
+    finally:
+        s.driver.close()
+        m.close()
+
+
+@needs_pty
+def test_a_maestro_that_ignores_the_pololu_protocol_s_device_number_is_named(caplog):
+    """protocol = "pololu": a Maestro whose device number is not the output's device_number
+    ignores every packet (the Pololu protocol's daisy chain); the hint names the number sent."""
+    master, slave = os.openpty()  # nothing answers on the other end
+    cfg = OutputConfig(kind="maestro", port=os.ttyname(slave), channels=channels("maestro", 2), protocol="pololu",
+                       device_number=7)
+    s = sink_for(cfg)
+    try:
+        with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+            s._tick(0.0)
+        assert "the Maestro answered nothing" in caplog.text
+        assert "device_number = 7" in caplog.text
+    finally:
+        s.driver.close()
+        os.close(master)
+        os.close(slave)
 
 
 @needs_pty

@@ -7,7 +7,7 @@ and knows its kind's start / safe-off sequences:
 | --------- | ----- | --------------------------------------- | ---------------------------- |
 | maestro   | us    | Set Speed from max_speed                | target 0 = no pulses (limp)  |
 | ssc32     | us    | —                                       | ``#<ch>P0`` (pulses off)     |
-| dynamixel | deg/rad/turns | Profile Velocity, Torque Enable = 1 | Sync Write Torque Enable = 0 |
+| dynamixel | deg/rad/turns | Profile Velocity, Goal = Present, Torque Enable = 1 | Sync Write Torque Enable = 0 |
 | odrive    | turns | Set_Axis_State CLOSED_LOOP (8)          | Set_Axis_State IDLE (1)      |
 | cubemars  | rad   | enter MIT motor mode                    | exit motor mode              |
 | dbc       | any   | —                                       | — (last safe value stays)    |
@@ -82,6 +82,9 @@ class SerialLink:
             why = str(e)
             if "exclusively lock" in why:
                 why = "in use by another process (a second mocapd?): " + why
+            elif getattr(e, "errno", None) == errno.EACCES:  # serial ttys are root:dialout 0660
+                why += (" (only root and the port's group, usually dialout, may open it: `sudo usermod -aG dialout "
+                        "$USER`, then log in again; the service, systemd/mocapd.service, runs in dialout)")
             raise DeviceNotAvailable(f"serial port {self.url}: {why}") from e
         self._fd = self.serial.fileno() if _plain_posix_port(self.serial) else None
         # loop://'s out_waiting is its echo not yet read back, not bytes on their way out
@@ -106,7 +109,7 @@ class SerialLink:
         except DeviceIOError:
             raise
         except Exception as e:  # SerialException, OSError, loop:// queue.Full: all mean "port gone/stuck"
-            raise DeviceIOError(f"serial port {self.url}: write failed: {e!r}") from e
+            raise DeviceIOError(f"serial port {self.url}: write failed: {_fault(e)}") from e
         self.bytes_sent += len(data)
 
     def _write_fd(self, data: bytes) -> int:
@@ -153,7 +156,7 @@ class SerialLink:
         try:
             return int(self.serial.out_waiting)
         except Exception as e:
-            raise DeviceIOError(f"serial port {self.url}: out_waiting failed: {e!r}") from e
+            raise DeviceIOError(f"serial port {self.url}: out_waiting failed: {_fault(e)}") from e
 
     def discard_queued(self) -> int:
         """Drop what is still queued to go out (pyserial's ``reset_output_buffer``: tcflush
@@ -184,7 +187,7 @@ class SerialLink:
             n = self.serial.in_waiting
             return self.serial.read(n) if n else b""
         except Exception as e:
-            raise DeviceIOError(f"serial port {self.url}: read failed: {e!r}") from e
+            raise DeviceIOError(f"serial port {self.url}: read failed: {_fault(e)}") from e
 
     def query(self, request: bytes, timeout: float, done) -> bytes:
         """Send ``request`` and collect the reply: what arrives until ``done(reply)`` says it is
@@ -236,6 +239,13 @@ class SerialLink:
         if t.is_alive():
             log.warning("serial port %s: closing waits for its queued output to drain (the adapter does not "
                         "take it); it goes on in the background", self.url)
+
+
+def _fault(e: Exception) -> str:
+    """A port's error as said in a fault: EIO, ENXIO, ENODEV (what a USB tty that disappeared, or
+    a pty whose other end closed, gives for every call) say that the device is gone."""
+    gone = getattr(e, "errno", None) in (errno.EIO, errno.ENXIO, errno.ENODEV)
+    return repr(e) + (" (the device is gone: unplugged or powered off? reconnected when it is back)" if gone else "")
 
 
 def _plain_posix_port(port) -> bool:
@@ -414,6 +424,27 @@ class Budget:
                 f"-> {100 * self.utilisation:.0f}% of {self.link_bps} bit/s")
 
 
+def does_not_fit(name: str, b: Budget) -> str:
+    """What the sink (at open) and check-config (a note) say of a rig that does not fit its link."""
+    return f"output {name} does not fit its link: {b.line()} (lower rate_hz or channels, or raise baudrate)"
+
+
+def budget_notes(outputs) -> list[str]:
+    """:func:`does_not_fit` for each enabled hardware output of ``outputs`` (OutputConfig,
+    validated) whose command frames need more than its link carries at its rate_hz."""
+    notes = []
+    for o in outputs:
+        if not o.enabled or o.kind not in DRIVERS:
+            continue
+        try:
+            b = make_driver(o).budget()
+        except Exception:  # noqa: BLE001 - what the driver refuses is the config check's problem
+            continue
+        if not b.fits:
+            notes.append(does_not_fit(o.sink_name, b))
+    return notes
+
+
 def link_budget(kind: str, frame_units: int, channels: int, rate_hz: float, link_bps: int) -> Budget:
     if kind in ("odrive", "cubemars", "dbc"):
         bits_per_s = frame_units * rate_hz
@@ -440,6 +471,9 @@ class Driver:
         # no pulses, after the safe-off or at its start-up): NaN there, an expected state, not a
         # reading gone wrong
         self.limp = np.zeros(len(self.channels), dtype=bool)
+        # set by read_positions when the device answered nothing at all (no byte on a port where a
+        # device would answer): what to check, added to the sink's "no valid position" warning
+        self.silence_hint: str | None = None
 
     def validate(self) -> None:
         """Encode min, neutral and max once: limits the wire cannot carry (or would not take as a
@@ -521,8 +555,8 @@ class Driver:
         """Where the actuators are, in command units (C,), read from the device after
         :meth:`enable`: NaN for a channel that gave no reading it can vouch for (no reply, a
         partial or corrupt one, "no position": then flagged in :attr:`limp`); None for a kind
-        that cannot report positions. The sink validates the values and resumes from them (else
-        from its last command)."""
+        that cannot report positions, and on ``loop://``, where no device answers. The sink
+        validates the values and resumes from them (else from its last command)."""
         return None
 
     def poll_status(self, now: float) -> None:
@@ -554,10 +588,11 @@ class MaestroDriver(Driver):
             raise SafetyError(f"maestro targets {q.tolist()} (quarter-us) below {maestro.MIN_QUARTER_US}")
         return maestro.encode_targets(self.cfg.protocol or "compact", self.index, q, self.cfg.device_number)
 
-    def open(self):
-        super().open()
-        if (self.cfg.protocol or "compact") == "pololu":
-            self.link.write(bytes([maestro.POLOLU_START]))  # lets a UART in auto-baud mode lock on
+    # (no lone 0xAA at open for a UART in "detect baud rate" mode: with protocol = "pololu" the
+    # first byte after every open is the 0xAA of a whole packet, enable's Set Speed or the
+    # safe-off's targets, which the guide lets be the baud indication byte. A lone one was cut
+    # short by the next packet's 0xAA: a serial protocol error, every servo sent to its home
+    # position, factory "off", at each connect and reconnect)
 
     def enable(self):
         """Set Speed per channel from max_speed: the Maestro then limits the slew itself as well
@@ -575,6 +610,8 @@ class MaestroDriver(Driver):
         included), two bytes each, in quarter-us. 0 is no pulses (the factory start-up, or after
         the safe-off): no position. A reply short of two bytes a channel is not used at all
         (which bytes belong to which channel is then unknown)."""
+        if self.link.loopback:  # no device answers on loop://: a kind without feedback there
+            return None
         proto = self.cfg.protocol or "compact"
         ask = b"".join(maestro.get_position(int(c), proto, self.cfg.device_number) for c in self.index)
         n = 2 * len(self.index)
@@ -582,6 +619,10 @@ class MaestroDriver(Driver):
         reply = self.link.query(ask, wait, lambda b: len(b) >= n)
         out = np.full(len(self.index), np.nan)
         self.limp = np.zeros(len(self.index), dtype=bool)
+        # not a byte back: the Maestro takes no command there either (its targets move nothing)
+        self.silence_hint = None if reply else MAESTRO_SILENT + (
+            f"; with protocol = \"pololu\" its device number (Serial Settings) must be device_number = "
+            f"{self.cfg.device_number}: a Maestro of another number ignores every packet" if proto == "pololu" else "")
         if len(reply) == n:
             q = np.frombuffer(reply, dtype="<u2").astype(np.float64)
             out = np.where(q > 0, q / 4.0, np.nan)
@@ -598,6 +639,13 @@ class MaestroDriver(Driver):
         zeros = np.zeros(len(self.channels), dtype=np.int64)
         self.link.write(maestro.encode_targets(self.cfg.protocol or "compact", self.index, zeros,
                                                self.cfg.device_number))
+
+
+MAESTRO_SILENT = ("the Maestro answered nothing: in a UART serial mode it ignores its USB command port (set "
+                  "Serial mode to \"USB Dual Port\" in the Maestro Control Center), and of its two USB ports "
+                  "only the first, the command port (usually /dev/ttyACM0), takes commands; on its RX/TX pins "
+                  "check baudrate, and in \"UART, detect baud rate\" mode give protocol = \"pololu\" (its 0xAA "
+                  "goes first)")
 
 
 class Ssc32Driver(Driver):
@@ -637,6 +685,7 @@ class DynamixelDriver(Driver):
     def __init__(self, cfg, config_dir=None):
         super().__init__(cfg, config_dir)
         self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
+        self._present: dict[int, int] | None = None
 
     def _counts(self, commands) -> np.ndarray:
         per_unit = {"deg": 1 / 360.0, "rad": 1 / (2 * math.pi), "turns": 1.0}
@@ -651,7 +700,15 @@ class DynamixelDriver(Driver):
                                              self.cfg.goal_address)
 
     def enable(self):
-        """Profile Velocity from max_speed (on-device speed limit), then Torque Enable."""
+        """Profile Velocity from max_speed (on-device speed limit), Goal Position where each servo
+        is, then Torque Enable. A servo whose torque comes on drives to its Goal Position register,
+        which holds the last goal it was sent (before an e-stop, or before mocapd last stopped)
+        for as long as it is powered: pushed or sagged elsewhere since, it jumped back at the full
+        Profile Velocity before the sink's ramp began, and the read after it took the old goal for
+        the start. So Present Position is read first (:meth:`read_positions` then gives that
+        reading: where the servo stays) and written as the goal of every servo that gave one
+        within the turn; a servo that gave none goes to its register's goal, as before."""
+        self._present = None if self.link.loopback else self._read_present()
         if self.cfg.profile_velocity_address >= 0:  # -1: a series without it
             per_s = {"deg": 1.0, "rad": 180.0 / math.pi, "turns": 360.0}
             # X series: 0.229 rpm per unit = 1.374 deg/s; 0 would mean "no limit", so at least 1;
@@ -660,6 +717,9 @@ class DynamixelDriver(Driver):
                    for i, c in zip(self.index, self.channels, strict=True)}
             self.link.write(dynamixel.sync_write(self.cfg.profile_velocity_address, 4,
                                                  {i: v.to_bytes(4, "little") for i, v in vel.items()}))
+        hold = {i: c for i, c in (self._present or {}).items() if 0 <= c < self.cfg.counts_per_turn}
+        if hold:
+            self.link.write(dynamixel.sync_goal_positions(hold, self.cfg.goal_address))
         self.link.write(dynamixel.sync_torque(self.index.tolist(), True, self.cfg.torque_address))
 
     def safe_off(self):
@@ -688,18 +748,30 @@ class DynamixelDriver(Driver):
     def open(self):
         super().open()
         self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
+        self._present: dict[int, int] | None = None  # what enable() read, for read_positions
 
     def read_positions(self):
-        """Sync Read of Present Position (X series 132, 4 bytes, signed counts). A servo that
-        does not answer, answers with a status error, a bad CRC or the wrong length: NaN."""
-        got = self._sync_read(PRESENT_POSITION_ADDRESS, 4)
+        """Present Position (X series 132, 4 bytes, signed counts), as read by :meth:`enable` just
+        before the torque came on (read now when enable read none). A servo that did not answer,
+        answered with a status error, a bad CRC or the wrong length: NaN."""
+        if self.link.loopback:  # no device answers on loop://: a kind without feedback there
+            return None
+        got, self._present = self._present, None
+        if got is None:
+            got = self._read_present()
         per_unit = {"deg": 360.0, "rad": 2 * math.pi, "turns": 1.0}
-        out = np.full(len(self.index), np.nan)
-        for k, (i, c) in enumerate(zip(self.index.tolist(), self.channels, strict=True)):
-            err, data = got.get(i, (None, b""))
-            if err is not None and not err & 0x7F and len(data) == 4:
-                out[k] = int.from_bytes(data, "little", signed=True) / self.cfg.counts_per_turn * per_unit[c.unit]
-        return out
+        return np.array([got[i] / self.cfg.counts_per_turn * per_unit[c.unit] if i in got else np.nan
+                         for i, c in zip(self.index.tolist(), self.channels, strict=True)], dtype=np.float64)
+
+    def _read_present(self) -> dict[int, int]:
+        """Sync Read of Present Position: {id: counts} of the servos that answered it well."""
+        got = self._sync_read(PRESENT_POSITION_ADDRESS, 4)
+        self.silence_hint = None if got else (
+            f"no servo answered: check the ids, the baud rate (baudrate {self.baudrate}; the servos' factory "
+            "setting is 57600), Protocol 2.0, the wiring and the servos' power (a Status Return Level of 0 "
+            "answers no read)")
+        return {i: int.from_bytes(data, "little", signed=True) for i, (err, data) in got.items()
+                if not err & 0x7F and len(data) == 4}
 
     def _sync_read(self, address: int, length: int) -> dict[int, tuple[int, bytes]]:
         """Sync Read of ``length`` bytes at ``address`` from every servo: {id: (error, data)} of
@@ -753,7 +825,8 @@ class DynamixelDriver(Driver):
                 self._misses[i] += 1
                 if self._misses[i] >= self.cfg.status_misses:
                     raise DeviceIOError(f"Dynamixel id {i}: no status reply to {self._misses[i]} reads in a row "
-                                        "(id, baud rate, wiring or power)")
+                                        "(id, baud rate, wiring or power; a servo whose Status Return Level is 0 "
+                                        "answers no read: status_period_s = 0 stops these reads)")
                 continue
             self._misses[i] = 0
             err, data = got[i]
