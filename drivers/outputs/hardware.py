@@ -295,6 +295,16 @@ class LatestWins:
         return False
 
 
+# SocketCAN error classes (linux/can/error.h): the id of an error frame
+CAN_ERR_LOSTARB = 0x002
+CAN_ERR_BUSOFF = 0x040
+CAN_ERROR_CLASSES = ((0x001, "TX timeout"), (CAN_ERR_LOSTARB, "lost arbitration"),
+                     (0x004, "controller problem (error warning / passive, overflow)"),
+                     (0x008, "protocol violation"), (0x010, "transceiver status"),
+                     (0x020, "no ACK (no other node on the bus?)"), (CAN_ERR_BUSOFF, "bus-off"),
+                     (0x080, "bus error"), (0x100, "controller restarted"))
+
+
 class CanLink:
     """A python-can bus (``interface`` socketcan, virtual, slcan, ...) on ``channel``."""
 
@@ -303,10 +313,13 @@ class CanLink:
         self.bus = None
         self.frames_sent = 0
         self.bytes_sent = 0
+        self.error_frames = 0
+        self._errors_logged: set[int] = set()
 
     def open(self) -> None:
         import can
 
+        self._errors_logged = set()
         try:
             self.bus = can.Bus(channel=self.channel, interface=self.interface, bitrate=self.bitrate)
         except (can.CanError, OSError, ValueError, ImportError) as e:
@@ -352,19 +365,41 @@ class CanLink:
         self.frames_sent += 1
         self.bytes_sent += len(data)
 
-    def receive(self, limit: int = 256) -> list:
-        """The frames waiting on the bus (never blocks; at most ``limit``)."""
+    def receive(self, limit: int | None = 256) -> list:
+        """The frames waiting on the bus (never blocks; at most ``limit``, None: all of them).
+        Error frames (python-can's SocketCAN bus receives them by default: their id is the
+        error class, their data its details) are no device's frames: they are left out, logged
+        (:meth:`_error_frame`), and a bus-off is a device fault."""
         import can
 
         if self.bus is None:
             raise DeviceIOError(f"CAN {self.channel} is not open")
         out = []
         try:
-            while len(out) < limit and (m := self.bus.recv(timeout=0)) is not None:
-                out.append(m)
+            while (limit is None or len(out) < limit) and (m := self.bus.recv(timeout=0)) is not None:
+                if m.is_error_frame:
+                    self._error_frame(m)
+                else:
+                    out.append(m)
         except (can.CanError, OSError, ValueError) as e:
             raise DeviceIOError(f"CAN {self.channel}: receive failed: {e}") from e
         return out
+
+    def _error_frame(self, m) -> None:
+        """An error frame: counted; each class logged once a connection (lost arbitration, a
+        bus's ordinary business, at debug); a bus-off raises DeviceIOError: the controller has
+        stopped sending, and what was queued to go out (an e-stop's off among it) may be lost."""
+        self.error_frames += 1
+        cls = m.arbitration_id
+        what = ", ".join(name for bit, name in CAN_ERROR_CLASSES if cls & bit) or f"class 0x{cls:03x}"
+        if cls & CAN_ERR_BUSOFF:
+            raise DeviceIOError(f"CAN {self.channel}: bus-off ({what}): the controller stopped sending (wiring, "
+                                "termination, bitrate, a node that floods errors); what was queued may be lost")
+        if cls not in self._errors_logged:
+            self._errors_logged.add(cls)
+            log.log(logging.DEBUG if cls == CAN_ERR_LOSTARB else logging.WARNING,
+                    "CAN %s: error frame: %s (data %s); further ones of this kind are counted, not logged",
+                    self.channel, what, bytes(m.data).hex(" "))  # fmt: skip
 
     def receive_until(self, timeout: float, done) -> list:
         """The frames that arrive until ``done(frames)`` says enough or ``timeout`` seconds pass."""
@@ -782,6 +817,15 @@ class _CanDriver(Driver):
             self.link.write(fid, data, ext)
         return True
 
+    def poll_status(self, now):
+        """Read what came on the bus since the last tick, and drop it: nothing reads a CAN
+        kind's frames between its position reads but this (a CubeMars answers every command;
+        other nodes send what they send), so they queued up, and the next read took the oldest
+        waiting as the device's state now (python-can's virtual bus keeps them all; a SocketCAN
+        socket the oldest few hundred). Error frames are logged, a bus-off is a fault
+        (:meth:`CanLink.receive`)."""
+        self.link.receive(None)
+
     def encode(self, commands):  # for budget(): total bits of one tick's frames
         raise NotImplementedError
 
@@ -808,6 +852,8 @@ class OdriveDriver(_CanDriver):
         self._seen: dict[int, float] = {}
         self._since: float | None = None  # sink time of the first poll after open / enable
         self._enabled = False
+        self._off_at: float | None = None  # sink time of the first poll after the safe-off
+        self._idle_resent: dict[int, float] = {}  # node: when IDLE was last sent again to it
         self._held: list = []
         self.nodes = tuple(sorted({int(i) for i in self.index}))  # fixed for the driver's life
 
@@ -835,6 +881,25 @@ class OdriveDriver(_CanDriver):
     def safe_off(self):
         self._state(odrive.AXIS_STATE_IDLE)
         self._enabled = False
+        self._off_at = None  # (sink time: set by the next poll_status)
+        self._idle_resent: dict[int, float] = {}
+
+    def _idle_again(self, n: int, now: float) -> None:
+        """Off (e-stop, stop) and node ``n``'s heartbeat, sent after the off, says closed loop:
+        the IDLE did not reach it (lost on its way: a TX queue flushed at a bus-off). It is
+        sent again at each such heartbeat; still in closed loop ``heartbeat_timeout_s`` after
+        the off, it is a device fault (reported; the reconnect sends the off again)."""
+        if self._off_at is None or self._seen[n] <= max(self._off_at, self._idle_resent.get(n, -math.inf)):
+            return  # a heartbeat from before the off, or before the last IDLE sent again
+        if n not in self._idle_resent:
+            log.warning("output %s: ODrive node %d still in closed loop under the e-stop or stop: "
+                        "Set_Axis_State IDLE sent again", self.cfg.sink_name, n)  # fmt: skip
+        self._idle_resent[n] = now
+        self.link.write(odrive.arbitration_id(n, odrive.SET_AXIS_STATE), odrive.set_axis_state(odrive.AXIS_STATE_IDLE))
+        if now - self._off_at > self.timeout:
+            raise DeviceIOError(f"ODrive node {n} stays in closed loop {now - self._off_at:.2f} s after it was asked "
+                                "for IDLE (e-stop or stop): it takes no Set_Axis_State (CAN Simple off, or "
+                                "its axis id)")
 
     def fault_detect_s(self) -> float:
         return max(self.timeout, 0.0)  # a missing heartbeat, or not in closed loop, after this
@@ -843,6 +908,10 @@ class OdriveDriver(_CanDriver):
         """Get_Encoder_Estimates per node, asked for by a remote frame (RTR); the cyclic ones
         count too. A node silent within the wait, or NaN: NaN. The other frames that come
         meanwhile (heartbeats) are kept for the next :meth:`poll_status`."""
+        # what waited on the bus is from before the request (cyclic estimates from before an
+        # e-stop, with heartbeat_timeout_s = 0 all of them since the connect): not where the
+        # axes are now. Its heartbeats are kept for poll_status
+        waiting = self._held + self.link.receive(None)
         for n in self.nodes:
             self.link.write(odrive.arbitration_id(n, odrive.GET_ENCODER_ESTIMATES), b"", remote_dlc=8)
         pos: dict[int, float] = {}
@@ -858,16 +927,20 @@ class OdriveDriver(_CanDriver):
             seen = len(frames)
             return len(pos) >= len(self.nodes)
 
-        self._held = self.link.receive_until(CAN_REPLY_WAIT_S, done)
+        got = self.link.receive_until(CAN_REPLY_WAIT_S, done)
+        self._held = [m for m in waiting if odrive.split_id(m.arbitration_id)[1] == odrive.HEARTBEAT] + got
         return np.array([pos.get(int(i), np.nan) for i in self.index], dtype=np.float64)
 
     def poll_status(self, now):
+        held, self._held = self._held, []
+        frames = held + self.link.receive(None)  # all of it: none left to go stale
         if self.timeout <= 0:
             return
         if self._since is None:
             self._since = now
-        held, self._held = self._held, []
-        for m in held + self.link.receive():
+        if not self._enabled and self._off_at is None:
+            self._off_at = now  # heartbeats read from the next tick on were sent after the off
+        for m in frames:
             hb = odrive.parse_heartbeat(m.arbitration_id, bytes(m.data)) if not m.is_extended_id else None
             if hb is not None and hb.node_id in self.nodes:
                 self.heartbeats[hb.node_id] = hb
@@ -875,6 +948,8 @@ class OdriveDriver(_CanDriver):
         where = "ODrive node"
         for n in self.nodes:
             hb = self.heartbeats.get(n)
+            if not self._enabled and hb is not None and hb.axis_state == odrive.AXIS_STATE_CLOSED_LOOP:
+                self._idle_again(n, now)
             if hb is not None and hb.axis_error:
                 raise DeviceIOError(f"{where} {n} reports axis error 0x{hb.axis_error:08x} ({hb.state_name}); "
                                     "clear it on the ODrive (odrivetool or Clear_Errors)")
@@ -917,6 +992,11 @@ class CubemarsDriver(_CanDriver):
                                   f"(mit_ranges[{k}])")
 
     def enable(self):
+        """Enter motor mode. What waits on the bus is dropped first: the motors' replies to
+        what was sent before (their state then), which :meth:`read_positions` would take for
+        their state now (a motor that sagged under the e-stop was commanded back, at kp, to
+        where it had been)."""
+        self.link.receive(None)
         for i in self.index:
             self.link.write(int(i), cubemars.ENTER_MOTOR_MODE)
 

@@ -1,0 +1,315 @@
+"""CAN outputs against nodes that behave as the real ones do, on python-can's virtual bus: a
+CubeMars AK motor in MIT mode answers every frame it gets with its state (enter / exit motor
+mode, zero and each command), an ODrive sends a heartbeat every 100 ms and, as 0.5.x does by
+default, its encoder estimates every 10 ms. What the sink reads back must be the nodes' state
+now, not frames that waited on the bus since; an e-stop's IDLE must reach every ODrive node
+(sent again while a heartbeat says closed loop); SocketCAN error frames (python-can receives
+them by default) are no device's frames, and a bus-off is a device fault."""
+
+import logging
+import struct
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from mocapd.daemon.config import OutputConfig
+from mocapd.daemon.sinks import HardwareSink
+from mocapd.drivers.outputs import cubemars, odrive
+from mocapd.drivers.outputs.hardware import make_driver
+from mocapd.drivers.outputs.retarget import Retargeter
+
+sys.path.insert(0, str(Path(__file__).parent))
+from outputs_common import channels, make_pose  # noqa: E402
+
+BENT = make_pose(np.full((24, 3), 0.3))
+
+
+@pytest.fixture(autouse=True)
+def _patient_reads(monkeypatch):
+    """The fakes answer from threads on a shared 2-core machine: a read waits up to 0.3 s (it
+    ends with the last reply, so only a silent device costs all of it)."""
+    from mocapd.drivers.outputs import hardware
+
+    monkeypatch.setattr(hardware, "CAN_REPLY_WAIT_S", 0.3)
+
+
+def wait_for(cond, timeout=2.0):
+    end = time.monotonic() + timeout
+    while not cond() and time.monotonic() < end:
+        time.sleep(0.002)
+    return cond()
+
+
+class FakeAk(threading.Thread):
+    """AK motors in MIT mode: every frame to a motor's id is answered with its state (id,
+    position, velocity, torque; master id 0). In motor mode a command moves it to the
+    commanded position; out of it the shaft is free (``sag`` moves it)."""
+
+    def __init__(self, channel, ids):
+        super().__init__(daemon=True)
+        self.bus = can.Bus(channel, interface="virtual")
+        self.pos = dict.fromkeys(ids, 0.0)
+        self.motor_mode = dict.fromkeys(ids, False)
+        self.handled = 0
+        self.lock = threading.Lock()
+        self._halt = threading.Event()
+        self.start()
+
+    def run(self):
+        while not self._halt.is_set():
+            m = self.bus.recv(0.005)
+            if m is None or m.arbitration_id not in self.pos or m.is_error_frame:
+                continue
+            i, d = m.arbitration_id, bytes(m.data)
+            with self.lock:
+                if d == cubemars.ENTER_MOTOR_MODE:
+                    self.motor_mode[i] = True
+                elif d == cubemars.EXIT_MOTOR_MODE:
+                    self.motor_mode[i] = False
+                elif d == cubemars.SET_ZERO:
+                    self.pos[i] = 0.0
+                elif self.motor_mode[i]:
+                    self.pos[i] = cubemars.unpack_command(d)[0]
+                reply = cubemars.pack_reply(i, self.pos[i], 0.0, 0.0)
+                self.handled += 1
+            self.bus.send(can.Message(arbitration_id=0, data=reply, is_extended_id=False))
+
+    def sag(self, positions):
+        with self.lock:
+            for i, p in positions.items():
+                assert not self.motor_mode[i], "only a free shaft moves by hand"
+                self.pos[i] = p
+
+    def close(self):
+        self._halt.set()
+        self.join(1)
+        self.bus.shutdown()
+
+
+def sink_on(kind, chan, n=2, **kw):
+    cfg = OutputConfig(kind=kind, port=chan, interface="virtual", channels=channels(kind, n), ramp_s=0.5, **kw)
+    return HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+
+
+def test_a_cubemars_resumes_after_an_e_stop_from_where_it_sagged_not_from_stale_replies(request):
+    """Each command is answered; nothing read those replies, so they waited on the bus (a
+    SocketCAN socket holds the oldest few hundred, the virtual bus all of them). At the clear
+    the read took the first stale reply as where the motor is: the output restarted at a
+    position from before the e-stop, and the first command, at kp, snapped the motor there
+    from where it had sagged under the e-stop."""
+    chan = f"cmf-{request.node.name}"
+    ak = FakeAk(chan, [1, 2])
+    s = sink_on("cubemars", chan)
+    try:
+        t = 0.0
+        for _ in range(150):
+            s.submit(BENT)
+            s._tick(t)
+            t += 0.01
+        assert wait_for(lambda: ak.handled >= 152)
+        tracked = dict(ak.pos)
+        assert all(abs(p) > 0.05 for p in tracked.values())
+        s.latch.trip("test")
+        for _ in range(5):
+            s._tick(t)
+            t += 0.01
+        assert wait_for(lambda: not any(ak.motor_mode.values()))
+        ak.sag({1: -1.2, 2: 1.1})  # limp under the e-stop: it moved
+        s.latch.clear()
+        s._tick(t)
+        assert s.positions_read == 2
+        assert s.safety.output == pytest.approx([-1.2, 1.1], abs=0.01)  # where it is, not tracked
+        # and the queue of replies does not grow while it runs (each tick reads what came)
+        for _ in range(100):
+            s.submit(BENT)
+            s._tick(t)
+            t += 0.01
+        assert wait_for(lambda: ak.handled >= 152 + 5 + 1 + 100)
+        s._tick(t)
+        assert s.driver.link.bus.queue.qsize() <= 4
+    finally:
+        s.driver.close()
+        ak.close()
+
+
+class FakeOdrive(threading.Thread):
+    """ODrive nodes: Set_Axis_State (``lose_idle``: that many IDLE requests are lost on their
+    way, as a frame flushed from the TX queue at a bus-off is), Set_Input_Pos moves the axis in
+    closed loop, a Get_Encoder_Estimates remote frame is answered at once; ``pump`` sends the
+    heartbeat and, as 0.5.x does by default (encoder_rate_ms 10), the encoder estimates."""
+
+    def __init__(self, channel, nodes):
+        super().__init__(daemon=True)
+        self.bus = can.Bus(channel, interface="virtual")
+        self.state = dict.fromkeys(nodes, odrive.AXIS_STATE_IDLE)
+        self.pos = dict.fromkeys(nodes, 0.0)
+        self.lose_idle = 0
+        self.then: list[can.Message] = []
+        self.idle_asked = 0
+        self.lock = threading.Lock()
+        self._halt = threading.Event()
+        self.start()
+
+    def run(self):
+        while not self._halt.is_set():
+            m = self.bus.recv(0.005)
+            if m is None or m.is_error_frame:
+                continue
+            node, cmd = odrive.split_id(m.arbitration_id)
+            if node not in self.state:
+                continue
+            with self.lock:
+                if cmd == odrive.SET_AXIS_STATE:
+                    want = struct.unpack_from("<I", bytes(m.data))[0]
+                    if want == odrive.AXIS_STATE_IDLE:
+                        self.idle_asked += 1
+                        if self.lose_idle > 0:
+                            self.lose_idle -= 1
+                            continue
+                    self.state[node] = want
+                elif cmd == odrive.SET_INPUT_POS and self.state[node] == odrive.AXIS_STATE_CLOSED_LOOP:
+                    self.pos[node] = struct.unpack_from("<f", bytes(m.data))[0]
+                elif cmd == odrive.GET_ENCODER_ESTIMATES and m.is_remote_frame:
+                    fid, data = odrive.encoder_estimates(node, self.pos[node])
+                    self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+                    for extra in self.then:  # other frames on the bus meanwhile
+                        self.bus.send(extra)
+
+    def pump(self, estimates=True):
+        with self.lock:
+            frames = [odrive.heartbeat(n, 0, self.state[n]) for n in self.state]
+            frames += [odrive.encoder_estimates(n, self.pos[n]) for n in self.state] if estimates else []
+        for fid, data in frames:
+            self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
+
+    def close(self):
+        self._halt.set()
+        self.join(1)
+        self.bus.shutdown()
+
+
+def test_an_odrive_without_heartbeat_reading_resumes_from_its_estimate_now_not_a_stale_one(request):
+    """heartbeat_timeout_s = 0 reads no heartbeats, so nothing read the bus between the
+    connects: at a clear the position read took the oldest cyclic estimate waiting there (from
+    the start of the run) as where the axis is."""
+    chan = f"odf-{request.node.name}"
+    fake = FakeOdrive(chan, [1, 2])
+    s = sink_on("odrive", chan, heartbeat_timeout_s=0)
+    try:
+        t = 0.0
+        for k in range(200):
+            s.submit(BENT)
+            s._tick(t)
+            if k % 2 == 0:
+                fake.pump()  # each 20 ms: heartbeats and estimates
+            t += 0.01
+        s.latch.trip("test")
+        s._tick(t)
+        assert wait_for(lambda: set(fake.state.values()) == {odrive.AXIS_STATE_IDLE})
+        with fake.lock:
+            fake.pos = {1: 0.21, 2: -0.18}  # turned by hand while idle
+        for _ in range(10):
+            t += 0.01
+            s._tick(t)
+            fake.pump()
+        s.latch.clear()
+        t += 0.01
+        s._tick(t)
+        assert s.positions_read == 2
+        assert s.safety.output == pytest.approx([0.21, -0.18], abs=1e-4)
+        assert s.driver.link.bus.queue.qsize() <= 8  # what came since is read each tick
+    finally:
+        s.driver.close()
+        fake.close()
+
+
+def test_an_e_stop_idle_that_does_not_reach_a_node_is_sent_again_until_its_heartbeat_says_idle(request, caplog):
+    """The e-stop's Set_Axis_State IDLE went out once. One lost on its way (a TX queue flushed at
+    a bus-off, a node busy rebooting its CAN) left that node in closed loop, holding its last
+    position with power, under the latched e-stop, while its heartbeats said so."""
+    chan = f"odf-{request.node.name}"
+    fake = FakeOdrive(chan, [1, 2])
+    s = sink_on("odrive", chan)
+    try:
+        t = 0.0
+        for k in range(100):
+            s.submit(BENT)
+            s._tick(t)
+            if k % 10 == 0:
+                fake.pump(estimates=False)
+            t += 0.01
+        assert wait_for(lambda: set(fake.state.values()) == {odrive.AXIS_STATE_CLOSED_LOOP})
+        fake.lose_idle = 3  # the first three IDLE requests are lost
+        with caplog.at_level(logging.WARNING, logger="mocapd"):
+            s.latch.trip("test")
+            for k in range(100):
+                s._tick(t)
+                if k % 10 == 0:
+                    fake.pump(estimates=False)
+                time.sleep(0.001)  # the fake's thread takes the frames
+                t += 0.01
+        assert set(fake.state.values()) == {odrive.AXIS_STATE_IDLE}, fake.state
+        assert fake.idle_asked >= 5
+        msgs = [r.getMessage() for r in caplog.records]
+        assert any("still in closed loop under the e-stop" in m for m in msgs), msgs
+        assert s.stats()["state"] == "estop"
+    finally:
+        s.driver.close()
+        fake.close()
+
+
+def test_error_frames_are_not_read_as_a_node_s_frames_and_a_bus_off_is_a_fault(request):
+    """python-can's SocketCAN bus receives error frames by default, their id the error class
+    (CAN_ERR_TX_TIMEOUT 0x001 | CAN_ERR_PROT 0x008 = 0x009: node 0's Get_Encoder_Estimates;
+    0x041, TX_TIMEOUT | BUSOFF: node 2's heartbeat), their data the error's details. They were
+    parsed as the nodes' frames: a position read back from an error's bytes, a heartbeat with an
+    "axis error". A bus-off is a device fault (reported, reconnected: what was queued is lost)."""
+    chan = f"odf-{request.node.name}"
+    fake = FakeOdrive(chan, [0, 2])
+    cfg = OutputConfig(kind="odrive", port=chan, interface="virtual", ramp_s=0.5,
+                       channels=[c.model_copy(update={"index": i}) for c, i in zip(channels("odrive", 2), (0, 2),
+                                                                                   strict=True)])
+    s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+    noise = can.Bus(chan, interface="virtual")
+
+    def error_frame(cls, data):
+        noise.send(can.Message(arbitration_id=cls, is_error_frame=True, is_extended_id=False, data=data))
+
+    try:
+        fake.pump(estimates=False)
+        with fake.lock:
+            fake.pos = {0: 0.1, 2: -0.1}
+            fake.state.pop(0)  # node 0 is silent for the read: no estimate from it
+            fake.then = [can.Message(arbitration_id=0x009, is_error_frame=True, is_extended_id=False,
+                                     data=struct.pack("<ff", 0.2, 0.0))]  # bytes that read as 0.2 turns
+        s.driver.open()
+        pos = s.driver.read_positions()
+        assert np.isnan(pos[0]) and pos[1] == pytest.approx(-0.1, abs=1e-6), pos
+        s.driver.close()
+        with fake.lock:
+            fake.state[0], fake.then = odrive.AXIS_STATE_IDLE, []
+        s.submit(BENT)
+        s._tick(0.0)
+        assert s.connected and s.safety.output == pytest.approx([0.1, -0.1], abs=1e-4)
+        t = 0.01
+        for k in range(50):
+            s.submit(BENT)
+            s._tick(t)
+            if k % 10 == 0:
+                fake.pump(estimates=False)
+                error_frame(0x001, bytes([0, 0x04, 0, 0, 0, 0, 0, 0]))  # TX timeout: node 0 "heartbeat"
+            t += 0.01
+        assert s.connected and s.stats()["errors"] == 0, s.last_error
+        error_frame(0x040, bytes(8))  # CAN_ERR_BUSOFF
+        s.submit(BENT)
+        s._tick(t)
+        assert not s.connected and "bus-off" in s.last_error
+    finally:
+        s.driver.close()
+        noise.shutdown()
+        fake.close()
