@@ -337,6 +337,9 @@ class OutputConfig(Section):
     dbc: str | None = Field(None, description="dbc: the DBC file")
     message: str | None = Field(None, description="dbc: message name")
     static_signals: dict[str, float] = Field({}, description="dbc: fixed values of the message's other signals")
+    safe_off_signals: dict[str, float] = Field(
+        {}, description="dbc: the safe-off (e-stop, stop) sends one frame, the last command with these signals set "
+        "(e.g. { Enable = 0 }); none given: nothing is sent, the device keeps its last frame")
     goal_address: int = Field(116, ge=0, lt=65536, description="dynamixel: Goal Position address (X series 116)")
     torque_address: int = Field(64, ge=0, lt=65536, description="dynamixel: Torque Enable address (X series 64)")
     profile_velocity_address: int = Field(
@@ -461,7 +464,7 @@ OUTPUT_KEYS: dict[str, tuple[str, ...]] = {
                              "status_period_s", "status_timeout_ms", "status_misses", "hardware_error_address"),
     "odrive": _CAN_KEYS + ("heartbeat_timeout_s",),
     "cubemars": _CAN_KEYS + ("mit_kp", "mit_kd", "mit_ranges"),
-    "dbc": _CAN_KEYS + ("dbc", "message", "static_signals"),
+    "dbc": _CAN_KEYS + ("dbc", "message", "static_signals", "safe_off_signals"),
     "vmc": ("queue", "host", "udp_port"),
     "websocket": ("queue", "host", "tcp_port", "token", "origins"),
     "bvh": ("queue", "path", "fps"),
@@ -1226,9 +1229,10 @@ def _check_dbc(o: OutputConfig, loc: tuple, probs: _Problems) -> None:
         if c.signal not in names:
             probs.add(loc + ("channels", j, "signal"),
                       f"message {msg.name} has no signal {c.signal!r} (has {', '.join(sorted(names))})")
-    for s in o.static_signals:
-        if s not in names:
-            probs.add(loc + ("static_signals", s), f"message {msg.name} has no signal {s!r}")
+    for key in ("static_signals", "safe_off_signals"):
+        for s in getattr(o, key):
+            if s not in names:
+                probs.add(loc + (key, s), f"message {msg.name} has no signal {s!r}")
 
 
 def load_config(path: str | Path | None = None, *, check_files: bool = False, own_cameras: bool = True) -> Config:

@@ -313,3 +313,86 @@ def test_error_frames_are_not_read_as_a_node_s_frames_and_a_bus_off_is_a_fault(r
         s.driver.close()
         noise.shutdown()
         fake.close()
+
+
+# ------------------------------------------------------------------------ DBC
+EXAMPLES = Path(__file__).resolve().parent.parent / "config" / "examples"
+
+
+def head_config(chan, **kw):
+    from mocapd.daemon.config import load_config
+
+    cfg = load_config(EXAMPLES / "can_dbc_head.toml").outputs[0]
+    return cfg.model_copy(update={"port": chan, "interface": "virtual", "dbc": str(EXAMPLES / "pan_tilt_head.dbc"),
+                                  **kw})
+
+
+def test_a_dbc_head_s_e_stop_sends_its_safe_off_signals_over_the_last_command(request):
+    """The example head has an Enable signal ("0 = let them go limp"); an e-stop only stopped
+    the frames, and a board that holds its last one kept the head powered on its last angles.
+    With ``safe_off_signals = { Enable = 0 }`` the safe-off (e-stop, stop) is one frame: the last
+    command with those signals set; after a clear the frames carry ``static_signals`` again."""
+    import cantools
+
+    chan = f"dbc-{request.node.name}"
+    rx = can.Bus(chan, interface="virtual")
+    db = cantools.database.load_file(str(EXAMPLES / "pan_tilt_head.dbc"))
+    cfg = head_config(chan)
+    assert cfg.safe_off_signals == {"Enable": 0.0}  # as the example gives it
+    s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+
+    def frames():
+        out = []
+        while (m := rx.recv(0.02)) is not None:
+            out.append(db.decode_message(m.arbitration_id, bytes(m.data)))
+        return out
+
+    try:
+        aa = np.zeros((24, 3))
+        aa[15] = [0.2, 0.4, 0.0]  # head: chin down a little, turned to the left
+        t = 0.0
+        for _ in range(100):
+            s.submit(make_pose(aa))
+            s._tick(t)
+            t += 0.02
+        last = frames()[-1]
+        assert last["Enable"] == 1 and last["Pan"] > 5 and last["Tilt"] > 5
+        s.latch.trip("test")
+        for _ in range(5):
+            s._tick(t)
+            t += 0.02
+        (off,) = frames()  # one frame, then nothing
+        assert off["Enable"] == 0
+        assert (off["Pan"], off["Tilt"]) == (pytest.approx(last["Pan"], abs=0.02), pytest.approx(last["Tilt"], abs=0.02))
+        s.latch.clear()
+        for _ in range(3):
+            s.submit(make_pose(aa))
+            s._tick(t)
+            t += 0.02
+        assert [f["Enable"] for f in frames()] == [1, 1, 1]
+        s._shutdown(0.2)  # a clean stop: the ease to neutral, then the off
+        got = frames()
+        assert got[-1]["Enable"] == 0 and all(f["Enable"] == 1 for f in got[:-1])
+    finally:
+        rx.shutdown()
+        s.driver.close()
+
+
+@pytest.mark.parametrize("off, where, why", [
+    ({"Enabl": 0.0}, "safe_off_signals.Enabl", "has no signal 'Enabl'"),
+    ({"Enable": 2.0}, "outputs[0]", "Enable"),
+])
+def test_dbc_safe_off_signals_that_the_message_cannot_carry_are_config_errors(tmp_path, off, where, why):
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.errors import ConfigError
+
+    text = (EXAMPLES / "can_dbc_head.toml").read_text()
+    assert "safe_off_signals = { Enable = 0.0 }" in text
+    text = text.replace("safe_off_signals = { Enable = 0.0 }",
+                        "safe_off_signals = { " + ", ".join(f"{k} = {v}" for k, v in off.items()) + " }")
+    (tmp_path / "head.toml").write_text(text)
+    (tmp_path / "pan_tilt_head.dbc").write_bytes((EXAMPLES / "pan_tilt_head.dbc").read_bytes())
+    with pytest.raises(ConfigError) as e:
+        load_config(tmp_path / "head.toml", check_files=True)
+    msg = "\n".join(str(p) for p in e.value.problems) if e.value.problems else str(e.value)
+    assert where in msg and why in msg, msg

@@ -48,11 +48,13 @@ class DbcEncoder:
         lo, hi = sig.minimum, sig.maximum
         return (lo, hi) if lo is not None and hi is not None and lo < hi else (None, None)
 
-    def encode(self, values: Sequence[float]) -> bytes:
-        """Encode one message; raises SafetyError if cantools refuses a value (out of the signal's range)."""
+    def encode(self, values: Sequence[float], overrides: Mapping[str, float] | None = None) -> bytes:
+        """Encode one message (the channels' ``values``, then ``overrides`` over them: a safe-off's
+        signals); raises SafetyError if cantools refuses a value (out of the signal's range)."""
         data = dict(self.base)
         for s, v in zip(self.signals, values, strict=True):
             data[s] = float(v)
+        data.update(overrides or {})
         try:
             return bytes(self.msg.encode(data))
         except Exception as e:  # cantools EncodeError / ValueError: never send a frame it could not encode

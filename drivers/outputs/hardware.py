@@ -10,7 +10,7 @@ and knows its kind's start / safe-off sequences:
 | dynamixel | deg/rad/turns | Profile Velocity, Torque Enable = 1 | Sync Write Torque Enable = 0 |
 | odrive    | turns | Set_Axis_State CLOSED_LOOP (8)          | Set_Axis_State IDLE (1)      |
 | cubemars  | rad   | enter MIT motor mode                    | exit motor mode              |
-| dbc       | any   | —                                       | — (last safe value stays)    |
+| dbc       | any   | —                                       | ``safe_off_signals`` frame, if any (else the last value stays) |
 
 Drivers are only ever called by :class:`mocapd.daemon.sinks.HardwareSink`,
 which passes every command through :mod:`mocapd.drivers.outputs.safety` and
@@ -1034,6 +1034,12 @@ class DbcDriver(_CanDriver):
         if not p.is_absolute() and config_dir is not None:
             p = Path(config_dir) / p
         self.encoder = DbcEncoder(p, cfg.message, [c.signal for c in self.channels], cfg.static_signals)
+        self.off_signals = dict(getattr(cfg, "safe_off_signals", None) or {})
+        unknown = sorted(set(self.off_signals) - {s.name for s in self.encoder.msg.signals})
+        if unknown:
+            raise ConfigError(f"output {cfg.sink_name}: safe_off_signals {unknown}: message {cfg.message!r} in "
+                              f"{p.name} has no such signal")
+        self._last_sent = np.array([c.neutral for c in self.channels], dtype=np.float64)
         n = self.encoder.msg.length
         if n > 8 or self.encoder.msg.is_fd:  # CanLink sends classic frames (a bus without FD refuses them)
             raise ConfigError(f"output {cfg.sink_name}: message {cfg.message!r} in {p.name} is a "
@@ -1047,6 +1053,26 @@ class DbcDriver(_CanDriver):
 
     def frames(self, commands):
         return [(self.encoder.frame_id, self.encoder.encode(commands), self.encoder.is_extended_id)]
+
+    def validate(self) -> None:
+        super().validate()
+        try:
+            self.encoder.encode(self._last_sent, self.off_signals)
+        except SafetyError as e:
+            raise ConfigError(f"output {self.cfg.sink_name}: safe_off_signals {self.off_signals} cannot be sent: "
+                              f"{e}") from e
+
+    def send(self, commands, now):
+        sent = super().send(commands, now)
+        self._last_sent = np.array(commands, dtype=np.float64)
+        return sent
+
+    def safe_off(self):
+        """With ``safe_off_signals``: one frame, the last command sent (neutral before any) with
+        those signals set (a head's Enable = 0); without: nothing (the device keeps its last frame)."""
+        if self.off_signals:
+            self.link.write(self.encoder.frame_id, self.encoder.encode(self._last_sent, self.off_signals),
+                            self.encoder.is_extended_id)
 
 
 DRIVERS: dict[str, type[Driver]] = {
