@@ -390,6 +390,39 @@ def check_inputs(cfg: Config, components: Components) -> None:
                     log.debug("camera %s: close after the check failed: %s", c.name, e)
 
 
+class _EstopOnSigusr1:
+    """SIGUSR1, the documented e-stop (``kill -USR1 <pid>``), latches the replay's sinks'
+    e-stop as it does the daemon's (its default action killed the replay: no safe-off, the
+    actuators left on their last command, no POSES.npz). The handler only trips the lock-free
+    latch (one that comes before the sinks exist is tripped as they start). Main thread only
+    (elsewhere nothing is installed); calling the object restores the old handler."""
+
+    def __init__(self, pipe) -> None:
+        import signal
+
+        self.pipe, self.tripped, self._old = pipe, False, None
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGUSR1, self._handle)
+
+    def _handle(self, _sig, _frame) -> None:  # attribute writes only
+        self.tripped = True
+        latch = self.pipe.estop_latch
+        if latch is not None:
+            latch.trip("SIGUSR1")
+
+    def started(self) -> None:
+        latch = self.pipe.estop_latch
+        if self.tripped and latch is not None:
+            latch.trip("SIGUSR1")
+
+    def __call__(self) -> None:
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGUSR1, self._old)
+            self._old = None
+
+
 def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = None,
                out_recording: str | Path | None = None, max_frames: int | None = None,
                components: Components | None = None, preview=None, on_result=None,
@@ -430,9 +463,14 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         if getattr(preview, "on_estop", False) is None:  # the page's button stops this replay's sinks
             preview.on_estop = pipe.estop
     t0 = time.perf_counter()
-    pipe.start()
+    usr1, usr1_latched = _EstopOnSigusr1(pipe), False
     try:
+        pipe.start()
+        usr1.started()
         while not pipe.wait_done(0.2):
+            if usr1.tripped and not usr1_latched:
+                usr1_latched = True
+                log.warning("SIGUSR1: e-stop latched: the outputs are off for the rest of the replay (which goes on)")
             if enough.is_set() or pipe.source_errors:
                 break
             if stop is not None and stop.is_set():
@@ -440,7 +478,10 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     except KeyboardInterrupt:
         log.warning("interrupted: writing what was processed")
     finally:
-        pipe.stop(timeout=cfg.daemon.shutdown_timeout_s + (30.0 if fast else 0.0))
+        try:
+            pipe.stop(timeout=cfg.daemon.shutdown_timeout_s + (30.0 if fast else 0.0))
+        finally:
+            usr1()
     wall = time.perf_counter() - t0
     errors = pipe.source_errors
     if errors:

@@ -1,0 +1,96 @@
+"""A replay driving hardware: SIGUSR1, the documented e-stop (``kill -USR1 <pid>``), latches the
+replay's sinks' e-stop as it does the daemon's. It killed ``mocapd replay`` outright (SIGUSR1's
+default action): no safe-off, an ODrive left in closed loop on its last command, and no
+POSES.npz. A fake ODrive on python-can's virtual bus, in the replay's process, says what it got."""
+
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+_REPLAY_ON_A_BUS = """
+import dataclasses, struct, sys, threading
+sys.path[:0] = [{tests!r}, {root!r}]
+import can
+from daemon_fakes import FakeRig, make_components
+from mocapd.daemon import cli, replay
+from mocapd.daemon.sinks import SinkFanout, build_sinks
+from mocapd.drivers.outputs import odrive
+
+replay.default_components = lambda: dataclasses.replace(
+    make_components(FakeRig(fps=30, file_time=True)), build_sinks=build_sinks, make_fanout=SinkFanout)
+bus = can.Bus("usr1", interface="virtual")
+positions = 0
+
+
+def node():  # ODrive node 3: says when it is asked for closed loop or idle, counts positions
+    global positions
+    while (m := bus.recv(1.0)) is not None or True:
+        if m is None:
+            continue
+        n, cmd = odrive.split_id(m.arbitration_id)
+        if n == 3 and cmd == odrive.SET_AXIS_STATE:
+            print("state", struct.unpack_from("<I", bytes(m.data))[0], positions, flush=True)
+        elif n == 3 and cmd == odrive.SET_INPUT_POS:
+            positions += 1
+            if positions == 20:
+                print("processing", flush=True)
+
+
+threading.Thread(target=node, daemon=True).start()
+sys.exit(cli.main(sys.argv[1:]))
+"""
+
+CONFIG = """
+[metrics]
+enabled = false
+
+[[outputs]]
+kind = "odrive"
+interface = "virtual"
+port = "usr1"
+heartbeat_timeout_s = 0
+ramp_s = 0.2
+
+[[outputs.channels]]
+name = "knee"
+index = 3
+joint = "r_knee"
+angle = "euler_x"
+unit = "turns"
+neutral = 0.0
+min = -0.5
+max = 0.5
+max_speed = 2.0
+"""
+
+
+def test_sigusr1_e_stops_a_replay_s_outputs_and_the_replay_goes_on(tmp_path):
+    vid = tmp_path / "cam0.mp4"
+    vid.write_bytes(b"")
+    (tmp_path / "replay.toml").write_text(CONFIG)
+    script = tmp_path / "run.py"
+    tests = Path(__file__).parent
+    script.write_text(_REPLAY_ON_A_BUS.format(tests=str(tests), root=str(tests.parent)))
+    out = tmp_path / "p.npz"
+    proc = subprocess.Popen([sys.executable, str(script), "replay", "-c", str(tmp_path / "replay.toml"), str(vid),
+                             "--realtime", "--out-poses", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().split()[:2] == ["state", "8"]  # closed loop at the connect
+        assert proc.stdout.readline().strip() == "processing"
+        proc.send_signal(signal.SIGUSR1)
+        line = proc.stdout.readline().split()  # the e-stop's off, while the replay runs on
+        assert line[:2] == ["state", "1"], (line, proc.poll())
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "e-stop (SIGUSR1): actuators off" in stderr
+    assert "state 8" not in stdout  # never enabled again, the stop's off included
+    assert f"poses: {out}" in stdout and len(np.load(out)["timestamps_ns"]) > 3
