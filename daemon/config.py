@@ -359,6 +359,9 @@ class OutputConfig(Section):
     mit_ranges: tuple[_PosFloat, _PosFloat, _PosFloat, _PosFloat, _PosFloat] = Field(
         (12.5, 50.0, 25.0, 500.0, 5.0),
         description="cubemars: firmware ranges p_max rad, v_max rad/s, t_max N m, kp_max, kd_max (AK70-10)")
+    reply_timeout_s: float = Field(
+        1.0, ge=0, le=10, description="cubemars: a motor in motor mode that answers none of its commands for this "
+        "long is a device fault (reported, reconnected: motor mode entered again); 0 = don't check")
     heartbeat_timeout_s: float = Field(
         1.0, ge=0, le=10, description="odrive: a node silent this long, reporting an axis error, or out of closed "
         "loop this long after enable is a device fault (reported, reconnected); 0 = don't read heartbeats")
@@ -463,7 +466,7 @@ OUTPUT_KEYS: dict[str, tuple[str, ...]] = {
     "dynamixel": _HW_KEYS + ("goal_address", "torque_address", "profile_velocity_address", "counts_per_turn",
                              "status_period_s", "status_timeout_ms", "status_misses", "hardware_error_address"),
     "odrive": _CAN_KEYS + ("heartbeat_timeout_s",),
-    "cubemars": _CAN_KEYS + ("mit_kp", "mit_kd", "mit_ranges"),
+    "cubemars": _CAN_KEYS + ("mit_kp", "mit_kd", "mit_ranges", "reply_timeout_s"),
     "dbc": _CAN_KEYS + ("dbc", "message", "static_signals", "safe_off_signals"),
     "vmc": ("queue", "host", "udp_port"),
     "websocket": ("queue", "host", "tcp_port", "token", "origins"),

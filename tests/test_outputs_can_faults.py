@@ -396,3 +396,50 @@ def test_dbc_safe_off_signals_that_the_message_cannot_carry_are_config_errors(tm
         load_config(tmp_path / "head.toml", check_files=True)
     msg = "\n".join(str(p) for p in e.value.problems) if e.value.problems else str(e.value)
     assert where in msg and why in msg, msg
+
+
+# ------------------------------------------------------------------- CubeMars silent
+def test_a_cubemars_motor_that_stops_answering_is_a_fault_and_motor_mode_is_entered_again(request):
+    """A motor that lost power (a brown-out at a load spike) answered nothing, and nothing
+    noticed: mocapd went on sending commands to it, all healthy in its stats, and a motor back
+    from power-up sits in rest mode, limp, ignoring them (only enter-motor-mode brings it back,
+    sent at a connect). Now a motor silent for ``reply_timeout_s`` while in motor mode is a
+    device fault: reported, reconnected, motor mode entered again. Under an e-stop (motor mode
+    exited, nothing sent) silence is no fault."""
+    chan = f"cmf-{request.node.name}"
+    ak = FakeAk(chan, [1, 2])
+    s = sink_on("cubemars", chan, reply_timeout_s=0.5)
+    try:
+        t = 0.0
+
+        def run(n):
+            nonlocal t
+            for _ in range(n):
+                s.submit(BENT)
+                s._tick(t)
+                time.sleep(0.0005)  # (the fake's thread answers)
+                t += 0.01
+
+        run(100)
+        assert s.stats()["errors"] == 0 and all(ak.motor_mode.values())
+        ak._halt.set()  # both lose power: silent, and back in rest mode when they come back
+        ak.join(1)
+        with ak.lock:
+            ak.motor_mode = dict.fromkeys(ak.motor_mode, False)
+        run(80)
+        assert s.stats()["errors"] >= 1 and "CubeMars motor 1: no reply" in s.last_error, s.last_error
+        ak2 = FakeAk(chan, [1, 2])  # powered again
+        try:
+            with ak2.lock:
+                ak2.pos = dict(ak.pos)
+            run(200)
+            assert all(ak2.motor_mode.values()), (s.stats(), ak2.handled)  # the reconnect entered motor mode again
+            errors = s.stats()["errors"]
+            s.latch.trip("test")
+            run(100)  # exited: no frames go, none come back, no fault
+            assert s.stats()["errors"] == errors and s.connected
+        finally:
+            ak2.close()
+    finally:
+        s.driver.close()
+        ak.bus.shutdown()

@@ -876,7 +876,7 @@ class OdriveDriver(_CanDriver):
 
     def enable(self):
         self._state(odrive.AXIS_STATE_CLOSED_LOOP)
-        self._enabled, self._since = True, None
+        self._enabled, self._since, self._answered = True, None, None
 
     def safe_off(self):
         self._state(odrive.AXIS_STATE_IDLE)
@@ -964,11 +964,54 @@ class OdriveDriver(_CanDriver):
 
 
 class CubemarsDriver(_CanDriver):
+    """MIT commands per motor. A motor answers every frame it gets with its state; with
+    ``reply_timeout_s`` > 0 one in motor mode that answers none for that long (no power, a
+    wrong id or bitrate) is a fault: the sink reports it and reconnects, which enters motor
+    mode again (a motor back from a power loss is in rest mode, limp, and ignores commands)."""
+
     kind = "cubemars"
 
     def __init__(self, cfg, config_dir=None):
         super().__init__(cfg, config_dir)
         self.ranges = cubemars.MitRanges(*cfg.mit_ranges)
+        self.timeout = float(getattr(cfg, "reply_timeout_s", 0.0))
+        self.ids = tuple(sorted({int(i) for i in self.index}))
+        self._seen: dict[int, float] = {}
+        self._since: float | None = None
+        self._enabled = False
+        self._answered: set[int] | None = None  # the motors that answered the last enter (read_positions)
+
+    def open(self):
+        super().open()
+        self._seen, self._since, self._enabled, self._answered = {}, None, False, None
+
+    def fault_detect_s(self) -> float:
+        return max(self.timeout, 0.0)
+
+    def poll_status(self, now):
+        """The replies since the last tick (read and dropped, so none go stale); in motor mode a
+        motor none came from for ``reply_timeout_s``, or that did not answer enter motor mode
+        (:meth:`read_positions`) that long ago, is a DeviceIOError."""
+        frames = self.link.receive(None)
+        if self.timeout <= 0 or not self._enabled:
+            return
+        if self._since is None:
+            self._since = now
+        # a motor that did not answer enter motor mode did not get it (off, or booting): it ignores
+        # the commands, and answers them once it is up in rest mode, so its silence ends
+        late = sorted(set(self.ids) - self._answered) if self._answered is not None else []
+        if late and now - self._since > self.timeout:
+            raise DeviceIOError(f"CubeMars motor {late[0]}: no reply to enter motor mode (power, motor id, CAN "
+                                "bitrate): it ignores commands until it gets one")
+        for m in frames:
+            r = None if m.is_extended_id or m.is_remote_frame else cubemars.unpack_reply(bytes(m.data), self.ranges)
+            if r is not None and r[0] in self.ids:
+                self._seen[r[0]] = now
+        for i in self.ids:
+            last = max(self._seen.get(i, self._since), self._since)
+            if now - last > self.timeout:
+                raise DeviceIOError(f"CubeMars motor {i}: no reply to its commands for {now - last:.2f} s (power, "
+                                    "motor id, CAN bitrate; reply_timeout_s = 0 stops checking)")
 
     def frames(self, commands):
         return [(int(i), cubemars.pack_command(float(v), 0.0, self.cfg.mit_kp, self.cfg.mit_kd, 0.0, self.ranges),
@@ -999,6 +1042,7 @@ class CubemarsDriver(_CanDriver):
         self.link.receive(None)
         for i in self.index:
             self.link.write(int(i), cubemars.ENTER_MOTOR_MODE)
+        self._enabled, self._since, self._answered = True, None, None
 
     def read_positions(self):
         """The motors answer the enter-motor-mode command (sent by :meth:`enable`) with their
@@ -1016,11 +1060,13 @@ class CubemarsDriver(_CanDriver):
             return len(pos) >= len(ids)
 
         self.link.receive_until(CAN_REPLY_WAIT_S, done)
+        self._answered = set(pos)
         return np.array([pos.get(int(i), np.nan) for i in self.index], dtype=np.float64)
 
     def safe_off(self):
         for i in self.index:
             self.link.write(int(i), cubemars.EXIT_MOTOR_MODE)
+        self._enabled = False
 
 
 class DbcDriver(_CanDriver):
