@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.daemon.config import Config, load_config, validate_dict
+from mocapd.daemon.config import HARDWARE_KINDS, Config, load_config, validate_dict
 from mocapd.daemon.errors import ConfigError, MocapError
 from mocapd.daemon.pipeline import Components, FrameResult, Pipeline, default_components
 from mocapd.daemon.writable import (
@@ -438,6 +438,11 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         raise ConfigError(f"--max-frames {max_frames}: at least 1")
     comp = components or default_components()
     check_inputs(cfg, comp)
+    hardware = [o.sink_name for o in cfg.outputs if o.enabled and o.kind in HARDWARE_KINDS]
+    if fast and hardware:
+        log.warning("replay --fast: hardware output(s) %s follow the poses at the pipeline's pace, not the "
+                    "recording's timing (the take plays faster or slower, within max_speed); --realtime drives "
+                    "them as recorded", ", ".join(hardware))  # fmt: skip
     results: list[FrameResult] = []
     enough = threading.Event()
     budget = _SetBudget(max_frames, lossless=fast)

@@ -94,3 +94,30 @@ def test_sigusr1_e_stops_a_replay_s_outputs_and_the_replay_goes_on(tmp_path):
     assert "e-stop (SIGUSR1): actuators off" in stderr
     assert "state 8" not in stdout  # never enabled again, the stop's off included
     assert f"poses: {out}" in stdout and len(np.load(out)["timestamps_ns"]) > 3
+
+
+def test_a_fast_replay_says_its_hardware_outputs_do_not_follow_the_recorded_timing(tmp_path, caplog):
+    """--fast (the default) hands the poses on as fast as the pipeline makes them: a hardware
+    output, ticking at its rate_hz on the newest pose, then plays the take faster (or slower)
+    than it was recorded, clipped by max_speed, and nothing said so."""
+    import logging
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from daemon_fakes import FakeRig, FakeSink, make_components
+
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.replay import replay_config, run_replay
+
+    (tmp_path / "replay.toml").write_text(CONFIG)
+    vid = tmp_path / "cam0.mp4"
+    vid.write_bytes(b"")
+    cfg = replay_config([vid], load_config(tmp_path / "replay.toml"))
+    for fast in (True, False):
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="mocapd"):
+            run_replay(cfg, fast=fast, max_frames=5, components=make_components(FakeRig(fps=30, file_time=True),
+                                                                                [FakeSink()]))
+        said = [r.getMessage() for r in caplog.records if "recording's timing" in r.getMessage()]
+        assert bool(said) == fast, said
+        if fast:
+            assert "odrive" in said[0] and "--realtime" in said[0]
