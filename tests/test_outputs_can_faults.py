@@ -443,3 +443,28 @@ def test_a_cubemars_motor_that_stops_answering_is_a_fault_and_motor_mode_is_ente
     finally:
         s.driver.close()
         ak.bus.shutdown()
+
+
+def test_an_error_class_is_logged_once_not_at_every_reconnect(request, caplog):
+    """A node that is off leaves the frames unacknowledged: "no ACK" error frames come at every
+    connection, and the missing heartbeat reconnects it every few seconds (a line each time was
+    the log spam the fault runs were made against): each class is logged once, then counted."""
+    from mocapd.drivers.outputs.hardware import CanLink
+
+    chan = f"odf-{request.node.name}"
+    noise = can.Bus(chan, interface="virtual")
+    link = CanLink(chan, "virtual", 1_000_000)
+    try:
+        with caplog.at_level(logging.WARNING, logger="mocapd"):
+            for _ in range(3):
+                link.open()
+                noise.send(can.Message(arbitration_id=0x020, is_error_frame=True, is_extended_id=False,
+                                       data=bytes(8)))
+                assert link.receive(None) == []
+                link.close()
+        lines = [r.getMessage() for r in caplog.records if "error frame" in r.getMessage()]
+        assert len(lines) == 1 and "no ACK" in lines[0], lines
+        assert link.error_frames == 3
+    finally:
+        link.close()
+        noise.shutdown()

@@ -319,7 +319,6 @@ class CanLink:
     def open(self) -> None:
         import can
 
-        self._errors_logged = set()
         try:
             self.bus = can.Bus(channel=self.channel, interface=self.interface, bitrate=self.bitrate)
         except (can.CanError, OSError, ValueError, ImportError) as e:
@@ -386,9 +385,11 @@ class CanLink:
         return out
 
     def _error_frame(self, m) -> None:
-        """An error frame: counted; each class logged once a connection (lost arbitration, a
-        bus's ordinary business, at debug); a bus-off raises DeviceIOError: the controller has
-        stopped sending, and what was queued to go out (an e-stop's off among it) may be lost."""
+        """An error frame: counted (``error_frames``); each class logged once for the link's life
+        (not at every reconnect: a node that is off brings "no ACK" at each one; lost
+        arbitration, a bus's ordinary business, at debug); a bus-off raises DeviceIOError: the
+        controller has stopped sending, and what was queued to go out (an e-stop's off among
+        it) may be lost."""
         self.error_frames += 1
         cls = m.arbitration_id
         what = ", ".join(name for bit, name in CAN_ERROR_CLASSES if cls & bit) or f"class 0x{cls:03x}"
