@@ -877,13 +877,13 @@ class OdriveDriver(_CanDriver):
 
     def enable(self):
         self._state(odrive.AXIS_STATE_CLOSED_LOOP)
-        self._enabled, self._since, self._answered = True, None, None
+        self._enabled, self._since = True, None
 
     def safe_off(self):
         self._state(odrive.AXIS_STATE_IDLE)
         self._enabled = False
         self._off_at = None  # (sink time: set by the next poll_status)
-        self._idle_resent: dict[int, float] = {}
+        self._idle_resent = {}
 
     def _idle_again(self, n: int, now: float) -> None:
         """Off (e-stop, stop) and node ``n``'s heartbeat, sent after the off, says closed loop:
