@@ -468,3 +468,59 @@ def test_an_error_class_is_logged_once_not_at_every_reconnect(request, caplog):
     finally:
         link.close()
         noise.shutdown()
+
+
+# ------------------------------------------------------------- one sender per id
+def test_an_id_another_process_sends_is_refused_at_open_and_retried(request, monkeypatch):
+    """Two mocapd processes on one bus (the daemon as a service and a replay of a take, both
+    with the ODrive knee): both commanded node 3, and when the daemon's e-stop idled it the
+    replay's fault handling asked for closed loop again. SocketCAN lets any process send, so
+    each id a sink sends is claimed for its process (an abstract Unix socket, which a
+    systemd service's PrivateTmp does not hide); the second is refused (reported, retried)
+    until the first lets go. (python-can's virtual bus is one process's: here the claim is
+    made for it as for a real one.)"""
+    from mocapd.drivers.outputs import hardware
+
+    monkeypatch.setattr(hardware, "UNCLAIMED_INTERFACES", ())
+    chan = f"claim-{request.node.name}"
+    first = sink_on("odrive", chan, n=1, heartbeat_timeout_s=0)  # node 1
+    second = sink_on("odrive", chan, n=1, heartbeat_timeout_s=0)  # node 1 too
+    cfg = OutputConfig(kind="odrive", port=chan, interface="virtual", heartbeat_timeout_s=0, ramp_s=0.5,
+                       channels=[channels("odrive", 1)[0].model_copy(update={"index": 2})])
+    beside = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))  # node 2: beside them
+    try:
+        first._tick(0.0)
+        second._tick(0.0)
+        beside._tick(0.0)
+        assert first.connected and beside.connected and not second.connected
+        assert "sent by another process" in second.last_error and "0x02c" in second.last_error
+        first._shutdown(0.05)  # it lets go
+        second._tick(1.0)  # the retry
+        assert second.connected, second.last_error
+    finally:
+        for s in (first, second, beside):
+            s.driver.close()
+
+
+def test_the_claim_is_seen_by_another_process(tmp_path):
+    import subprocess
+
+    from mocapd.daemon.errors import DeviceNotAvailable
+    from mocapd.drivers.outputs.hardware import claim_can_ids
+
+    code = ("import sys; from mocapd.drivers.outputs.hardware import claim_can_ids\n"
+            "held = claim_can_ids('socketcan', 'mocapd-test-can9', {(False, 0x2C)})\n"
+            "print('ready', flush=True); sys.stdin.readline()\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        with pytest.raises(DeviceNotAvailable, match="0x02c is sent by another process"):
+            claim_can_ids("socketcan", "mocapd-test-can9", {(False, 0x2B), (False, 0x2C)})
+        held = claim_can_ids("socketcan", "mocapd-test-can9", {(False, 0x2B)})  # (the refused claim let go)
+        assert len(held) == 1
+        held[0].close()
+    finally:
+        proc.stdin.close()
+        proc.wait(10)
+    held = claim_can_ids("socketcan", "mocapd-test-can9", {(False, 0x2C)})  # gone with the process
+    held[0].close()

@@ -305,8 +305,48 @@ CAN_ERROR_CLASSES = ((0x001, "TX timeout"), (CAN_ERR_LOSTARB, "lost arbitration"
                      (0x080, "bus error"), (0x100, "controller restarted"))
 
 
+# interfaces whose buses live in one process (python-can's virtual bus): no claim across processes
+UNCLAIMED_INTERFACES = ("virtual",)
+
+
+def claim_can_ids(interface: str, channel: str, ids) -> list:
+    """Claim the arbitration ids ``ids`` ((extended, id) pairs) this process sends on a bus,
+    for as long as the returned sockets stay open: one abstract Unix socket per id (Linux;
+    seen by every process of the machine's network namespace, whatever its /tmp or /run, a
+    systemd service's PrivateTmp and ProtectSystem included; gone with the process). An id
+    another process (a second mocapd: the daemon and a replay on one ODrive) holds is
+    DeviceNotAvailable: two senders interleave their commands on one node, and an e-stop
+    reaches one of them (the other's fault handling asked for closed loop again). Elsewhere
+    than Linux nothing is claimed."""
+    import socket
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return []
+    held = []
+    try:
+        for ext, fid in sorted(ids):
+            name = f"mocapd-can:{interface}:{channel}:{'x' if ext else 's'}{fid:x}"
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            held.append(s)
+            try:
+                s.bind("\0" + name)
+            except OSError as e:
+                if e.errno != errno.EADDRINUSE:
+                    raise
+                raise DeviceNotAvailable(f"CAN {interface}:{channel}: id 0x{fid:03x} is sent by another process (a "
+                                         "second mocapd: a daemon and a replay on one node?); two senders would "
+                                         "interleave their commands and an e-stop reach one of them") from e
+    except BaseException:
+        for s in held:
+            s.close()
+        raise
+    return held
+
+
 class CanLink:
-    """A python-can bus (``interface`` socketcan, virtual, slcan, ...) on ``channel``."""
+    """A python-can bus (``interface`` socketcan, virtual, slcan, ...) on ``channel``. Opening it
+    claims ``claim_ids`` (the ids its driver sends, :func:`claim_can_ids`) for this process."""
 
     def __init__(self, channel: str, interface: str, bitrate: int) -> None:
         self.channel, self.interface, self.bitrate = channel, interface, int(bitrate)
@@ -315,14 +355,24 @@ class CanLink:
         self.bytes_sent = 0
         self.error_frames = 0
         self._errors_logged: set[int] = set()
+        self.claim_ids: set[tuple[bool, int]] = set()
+        self._claims: list = []
 
     def open(self) -> None:
         import can
 
+        if self.interface not in UNCLAIMED_INTERFACES and not self._claims:
+            self._claims = claim_can_ids(self.interface, self.channel, self.claim_ids)
         try:
             self.bus = can.Bus(channel=self.channel, interface=self.interface, bitrate=self.bitrate)
         except (can.CanError, OSError, ValueError, ImportError) as e:
+            self._release()
             raise DeviceNotAvailable(f"CAN {self.interface}:{self.channel}: {e}") from e
+
+    def _release(self) -> None:
+        claims, self._claims = self._claims, []
+        for s in claims:
+            s.close()
 
     @property
     def is_open(self) -> bool:
@@ -421,6 +471,7 @@ class CanLink:
                 b.shutdown()
             except Exception:
                 pass
+        self._release()
 
 
 # ---------------------------------------------------------------- link budget
@@ -810,6 +861,12 @@ class _CanDriver(Driver):
 
     def frames(self, commands) -> list[tuple[int, bytes, bool]]:
         raise NotImplementedError
+
+    def open(self):
+        # the ids of the tick's frames are claimed for this process (CanLink.open)
+        neutral = np.array([c.neutral for c in self.channels], dtype=np.float64)
+        self.link.claim_ids = {(bool(ext), int(fid)) for fid, _, ext in self.frames(neutral)}
+        super().open()
 
     def send(self, commands, now):
         """Every frame of the tick (never skipped: python-can shows no queue to look at; a full
