@@ -524,3 +524,67 @@ def test_the_claim_is_seen_by_another_process(tmp_path):
         proc.wait(10)
     held = claim_can_ids("socketcan", "mocapd-test-can9", {(False, 0x2C)})  # gone with the process
     held[0].close()
+
+
+# ------------------------------------------------------------------ NaN, no person
+@pytest.mark.parametrize("kind", ["odrive", "cubemars", "dbc"])
+def test_nan_poses_and_a_missing_person_put_only_finite_commands_within_limits_on_the_bus(request, kind):
+    """Poses with NaN, inf and 1e300 angles, "lost" ones and gaps with no pose at all, decoded
+    back from the bus (CAN Simple float32, the MIT fields, the DBC signals): every command
+    finite, within [min, max], and within the slew limit of the one before."""
+    import cantools
+
+    chan = f"nan-{request.node.name}"
+    rx = can.Bus(chan, interface="virtual")
+    if kind == "dbc":
+        cfg = head_config(chan, ramp_s=0.2)
+        db = cantools.database.load_file(str(EXAMPLES / "pan_tilt_head.dbc"))
+    else:
+        cfg = OutputConfig(kind=kind, port=chan, interface="virtual", channels=channels(kind, 2), ramp_s=0.2,
+                           **({"reply_timeout_s": 0} if kind == "cubemars" else {"heartbeat_timeout_s": 0}))
+    s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+    lo, hi, speed = s.retarget.lo, s.retarget.hi, s.retarget.max_speed
+
+    def decode(m):
+        d = bytes(m.data)
+        if kind == "odrive":
+            return struct.unpack_from("<f", d)[0] if odrive.split_id(m.arbitration_id)[1] == odrive.SET_INPUT_POS \
+                else None
+        if kind == "cubemars":
+            return None if d[:7] == b"\xff" * 7 else cubemars.unpack_command(d)[0]
+        v = db.decode_message(m.arbitration_id, d)
+        return (v["Pan"], v["Tilt"])
+
+    rng = np.random.default_rng(7)
+    bad = [np.nan, np.inf, -np.inf, 1e300]
+    t, prev = 0.0, None
+    try:
+        for k in range(400):
+            r = rng.random() if k < 300 else 1.0  # (and at the end the person is gone)
+            if r < 0.15:
+                aa = rng.normal(scale=0.6, size=(24, 3))
+                aa[rng.integers(24)] = bad[rng.integers(4)]
+                s.submit(make_pose(aa))
+            elif r < 0.25:
+                s.submit(make_pose(rng.normal(scale=0.6, size=(24, 3)), tracking="lost"))
+            elif r < 0.7 or k >= 300:  # no pose this tick
+                pass
+            else:
+                s.submit(make_pose(rng.normal(scale=0.6, size=(24, 3))))
+            s._tick(t)
+            got = [x for m in iter(lambda: rx.recv(0), None) if (x := decode(m)) is not None]
+            if kind == "dbc" and got:
+                got = [np.array(got[-1])]
+            elif got:
+                got = [np.array(got)]  # one per channel, in order
+            for v in got:
+                assert np.isfinite(v).all() and (v >= lo - 0.02).all() and (v <= hi + 0.02).all(), v
+                if prev is not None:
+                    assert (np.abs(v - prev) <= speed * s.safety.max_dt + 0.02).all(), (v, prev)
+                prev = v
+            t += 1.0 / cfg.rate_hz
+        assert s.safety.rejected > 0 and s.safety.state == "neutral"
+        assert prev == pytest.approx(s.retarget.neutral, abs=0.02)
+    finally:
+        rx.shutdown()
+        s.driver.close()
