@@ -394,7 +394,7 @@ def test_dbc_safe_off_signals_that_the_message_cannot_carry_are_config_errors(tm
     (tmp_path / "pan_tilt_head.dbc").write_bytes((EXAMPLES / "pan_tilt_head.dbc").read_bytes())
     with pytest.raises(ConfigError) as e:
         load_config(tmp_path / "head.toml", check_files=True)
-    msg = "\n".join(str(p) for p in e.value.problems) if e.value.problems else str(e.value)
+    msg = "\n".join(f"{p[2]}: {p[3]}" for p in e.value.problems) if e.value.problems else str(e.value)
     assert where in msg and why in msg, msg
 
 
@@ -410,25 +410,29 @@ def test_a_cubemars_motor_that_stops_answering_is_a_fault_and_motor_mode_is_ente
     ak = FakeAk(chan, [1, 2])
     s = sink_on("cubemars", chan, reply_timeout_s=0.5)
     try:
-        t = 0.0
+        t, alive = 0.0, [ak]
 
         def run(n):
             nonlocal t
             for _ in range(n):
                 s.submit(BENT)
                 s._tick(t)
-                time.sleep(0.0005)  # (the fake's thread answers)
+                for m in alive:  # the motors' thread has taken the tick's frames (the sink's clock is simulated)
+                    wait_for(lambda m=m: m.bus.queue.empty(), 1.0)
+                time.sleep(0.0002)
                 t += 0.01
 
         run(100)
         assert s.stats()["errors"] == 0 and all(ak.motor_mode.values())
         ak._halt.set()  # both lose power: silent, and back in rest mode when they come back
         ak.join(1)
+        alive.clear()
         with ak.lock:
             ak.motor_mode = dict.fromkeys(ak.motor_mode, False)
         run(80)
-        assert s.stats()["errors"] >= 1 and "CubeMars motor 1: no reply" in s.last_error, s.last_error
+        assert s.stats()["errors"] >= 1 and "no reply to its commands" in s.last_error, s.last_error
         ak2 = FakeAk(chan, [1, 2])  # powered again
+        alive.append(ak2)
         try:
             with ak2.lock:
                 ak2.pos = dict(ak.pos)
@@ -588,3 +592,24 @@ def test_nan_poses_and_a_missing_person_put_only_finite_commands_within_limits_o
     finally:
         rx.shutdown()
         s.driver.close()
+
+
+@pytest.mark.parametrize("dbc_unit, ok", [("deg", True), ("rad", False), ("°", True), ("radians", False),
+                                          ("", True), ("Nm", True)])
+def test_a_dbc_channel_in_another_unit_than_its_signal_is_a_config_error(tmp_path, dbc_unit, ok):
+    """A channel in degrees writing a signal the DBC gives in radians sent 57 times the angle (the
+    channel's unit sets its gain); with the signal's range set wide or not at all nothing caught
+    it. A signal whose unit is none of the angle units (or none at all) is not compared."""
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.errors import ConfigError
+
+    dbc = (EXAMPLES / "pan_tilt_head.dbc").read_text().replace('[-90|90] "deg"', f'[0|0] "{dbc_unit}"')
+    (tmp_path / "pan_tilt_head.dbc").write_text(dbc, encoding="utf-8")
+    (tmp_path / "head.toml").write_text((EXAMPLES / "can_dbc_head.toml").read_text())
+    if ok:
+        load_config(tmp_path / "head.toml", check_files=True)
+        return
+    with pytest.raises(ConfigError) as e:
+        load_config(tmp_path / "head.toml", check_files=True)
+    msg = "\n".join(f"{p[2]}: {p[3]}" for p in e.value.problems) if e.value.problems else str(e.value)
+    assert "'pan'" in msg and "deg" in msg and repr(dbc_unit) in msg, msg

@@ -1127,6 +1127,13 @@ class CubemarsDriver(_CanDriver):
         self._enabled = False
 
 
+# a DBC signal's unit string (lower case) -> the channel unit it is: a channel in another one is
+# a config error (a signal in no unit of these is not compared)
+DBC_UNITS = {"deg": "deg", "degree": "deg", "degrees": "deg", "°": "deg", "rad": "rad", "radian": "rad",
+             "radians": "rad", "turn": "turns", "turns": "turns", "rev": "turns", "us": "us", "µs": "us",
+             "μs": "us"}
+
+
 class DbcDriver(_CanDriver):
     kind = "dbc"
 
@@ -1150,6 +1157,12 @@ class DbcDriver(_CanDriver):
                               f"{'CAN FD' if self.encoder.msg.is_fd else str(n) + '-byte'} frame: a dbc output "
                               "sends classic CAN frames, 8 data bytes at most")
         for c in self.channels:
+            sig_unit = (self.encoder.msg.get_signal_by_name(c.signal).unit or "").strip()
+            known = DBC_UNITS.get(sig_unit.lower())
+            if known is not None and known != c.unit:
+                raise ConfigError(f"output {cfg.sink_name}: channel {c.name!r} is in {c.unit} but signal {c.signal} "
+                                  f"in {p.name} is in {sig_unit!r}: its commands would be sent in the wrong unit "
+                                  f"(give the channel unit = \"{known}\")")
             lo, hi = self.encoder.signal_range(c.signal)
             if lo is not None and (c.min < lo or c.max > hi):
                 raise ConfigError(f"output {cfg.sink_name}: channel {c.name!r} limits [{c.min}, {c.max}] exceed "
