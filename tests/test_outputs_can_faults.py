@@ -613,3 +613,39 @@ def test_a_dbc_channel_in_another_unit_than_its_signal_is_a_config_error(tmp_pat
         load_config(tmp_path / "head.toml", check_files=True)
     msg = "\n".join(f"{p[2]}: {p[3]}" for p in e.value.problems) if e.value.problems else str(e.value)
     assert "'pan'" in msg and "deg" in msg and repr(dbc_unit) in msg, msg
+
+
+def test_a_stop_s_idle_that_does_not_reach_a_node_is_sent_again_before_the_link_closes(request, caplog):
+    """A clean stop (SIGTERM, systemctl stop) eases to neutral, sends IDLE once and closes: one
+    lost on its way left the node in closed loop, powered, after mocapd had exited. The close
+    now waits for each node's next heartbeat (at most STOP_CONFIRM_S), sending IDLE again to
+    one that still says closed loop."""
+    chan = f"odf-{request.node.name}"
+    fake = FakeOdrive(chan, [1, 2])
+    s = sink_on("odrive", chan)
+    beat = threading.Event()
+
+    def heartbeats():  # the nodes' own 100 ms heartbeats while the stop blocks the test's thread
+        while not beat.wait(0.1):
+            fake.pump(estimates=False)
+
+    hb = threading.Thread(target=heartbeats, daemon=True)
+    try:
+        t = 0.0
+        for k in range(100):
+            s.submit(BENT)
+            s._tick(t)
+            if k % 10 == 0:
+                fake.pump(estimates=False)
+            t += 0.01
+        assert wait_for(lambda: set(fake.state.values()) == {odrive.AXIS_STATE_CLOSED_LOOP})
+        fake.lose_idle = 1
+        hb.start()
+        with caplog.at_level(logging.WARNING, logger="mocapd"):
+            s._shutdown(0.1)
+        assert wait_for(lambda: set(fake.state.values()) == {odrive.AXIS_STATE_IDLE}, 1.0), fake.state
+        assert any("still in closed loop" in r.getMessage() for r in caplog.records)
+    finally:
+        beat.set()
+        s.driver.close()
+        fake.close()

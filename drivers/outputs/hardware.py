@@ -38,7 +38,13 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.daemon.errors import ConfigError, DeviceIOError, DeviceNotAvailable, SafetyError
+from mocapd.daemon.errors import (
+    ConfigError,
+    DeviceError,
+    DeviceIOError,
+    DeviceNotAvailable,
+    SafetyError,
+)
 from mocapd.drivers.outputs import cubemars, dynamixel, maestro, odrive, ssc32
 
 log = logging.getLogger(__name__)
@@ -711,6 +717,9 @@ REPLY_LATENCY_S = 0.02
 CAN_REPLY_WAIT_S = 0.05
 # how long a CAN frame may wait for room in the interface's TX queue before it is a fault
 SEND_TIMEOUT_S = 0.05
+# how long closing an ODrive link after a stop's IDLE waits for the nodes' heartbeats to say so
+# (the firmware's default heartbeat period is 100 ms)
+STOP_CONFIRM_S = 0.35
 
 # Dynamixel X series factory Return Delay Time (register 9 = 250, 2 us units): a servo answers
 # this long after the instruction packet ends
@@ -910,6 +919,7 @@ class OdriveDriver(_CanDriver):
         self._seen: dict[int, float] = {}
         self._since: float | None = None  # sink time of the first poll after open / enable
         self._enabled = False
+        self._confirm = False  # a safe-off no poll has followed yet (close waits for its heartbeats)
         self._off_at: float | None = None  # sink time of the first poll after the safe-off
         self._idle_resent: dict[int, float] = {}  # node: when IDLE was last sent again to it
         self._held: list = []
@@ -941,6 +951,45 @@ class OdriveDriver(_CanDriver):
         self._enabled = False
         self._off_at = None  # (sink time: set by the next poll_status)
         self._idle_resent = {}
+        self._confirm = self.timeout > 0  # a close before the next poll waits for the heartbeats
+
+    def close(self):
+        """After a safe-off no poll followed (a clean stop): the nodes' next heartbeats are
+        waited for, at most :data:`STOP_CONFIRM_S`, and IDLE sent again to one that still says
+        closed loop (one lost on its way left the node powered after mocapd exited); then
+        the link closes."""
+        if self._confirm and self.link.is_open:
+            try:
+                self._confirm_off(STOP_CONFIRM_S)
+            except DeviceError as e:  # the link is closed whatever happens
+                log.debug("output %s: no heartbeat read after the off: %s", self.cfg.sink_name, e)
+        self._confirm = False
+        super().close()
+
+    def _confirm_off(self, wait_s: float) -> None:
+        self.link.receive(None)  # from before the off
+        t0 = time.monotonic()
+        sent = dict.fromkeys(self.nodes, t0)  # when IDLE last went to each node
+        pending, warned = set(self.nodes), False
+        while pending and time.monotonic() - t0 < wait_s:
+            got = self.link.receive(None)
+            now = time.monotonic()
+            for m in got:
+                hb = odrive.parse_heartbeat(m.arbitration_id, bytes(m.data)) if not m.is_extended_id else None
+                if hb is None or hb.node_id not in pending or now - sent[hb.node_id] < 0.01:
+                    continue  # (a heartbeat so soon after the IDLE may have left before it came)
+                if hb.axis_state != odrive.AXIS_STATE_CLOSED_LOOP:
+                    pending.discard(hb.node_id)
+                    continue
+                if not warned:
+                    log.warning("output %s: ODrive node %d still in closed loop after the stop's IDLE: sent again",
+                                self.cfg.sink_name, hb.node_id)  # fmt: skip
+                    warned = True
+                self.link.write(odrive.arbitration_id(hb.node_id, odrive.SET_AXIS_STATE),
+                                odrive.set_axis_state(odrive.AXIS_STATE_IDLE))
+                sent[hb.node_id] = now
+            if not got:
+                time.sleep(0.002)
 
     def _idle_again(self, n: int, now: float) -> None:
         """Off (e-stop, stop) and node ``n``'s heartbeat, sent after the off, says closed loop:
@@ -990,6 +1039,7 @@ class OdriveDriver(_CanDriver):
         return np.array([pos.get(int(i), np.nan) for i in self.index], dtype=np.float64)
 
     def poll_status(self, now):
+        self._confirm = False  # (the e-stop's off: its heartbeats are checked here, _idle_again)
         held, self._held = self._held, []
         frames = held + self.link.receive(None)  # all of it: none left to go stale
         if self.timeout <= 0:
