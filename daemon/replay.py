@@ -396,6 +396,39 @@ def check_inputs(cfg: Config, components: Components) -> None:
                     log.debug("camera %s: close after the check failed: %s", c.name, e)
 
 
+class _EstopOnSigusr1:
+    """SIGUSR1, the documented e-stop (``kill -USR1 <pid>``), latches the replay's sinks'
+    e-stop as it does the daemon's (its default action killed the replay: no safe-off, the
+    actuators left on their last command, no POSES.npz). The handler only trips the lock-free
+    latch (one that comes before the sinks exist is tripped as they start). Main thread only
+    (elsewhere nothing is installed); calling the object restores the old handler."""
+
+    def __init__(self, pipe) -> None:
+        import signal
+
+        self.pipe, self.tripped, self._old = pipe, False, None
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGUSR1, self._handle)
+
+    def _handle(self, _sig, _frame) -> None:  # attribute writes only
+        self.tripped = True
+        latch = self.pipe.estop_latch
+        if latch is not None:
+            latch.trip("SIGUSR1")
+
+    def started(self) -> None:
+        latch = self.pipe.estop_latch
+        if self.tripped and latch is not None:
+            latch.trip("SIGUSR1")
+
+    def __call__(self) -> None:
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGUSR1, self._old)
+            self._old = None
+
+
 def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = None,
                out_recording: str | Path | None = None, max_frames: int | None = None,
                components: Components | None = None, preview=None, on_result=None,
@@ -411,6 +444,13 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         raise ConfigError(f"--max-frames {max_frames}: at least 1")
     comp = components or default_components()
     check_inputs(cfg, comp)
+    hardware = [o.sink_name for o in cfg.outputs if o.enabled and o.kind in HARDWARE_KINDS]
+    if fast and hardware:
+        # (a sink ticks at its rate_hz and takes the newest pose)
+        log.warning("replay --fast: hardware output(s) %s follow the poses at the pipeline's pace, not the "
+                    "recording's timing (the take plays faster or slower, slew-limited; poses further apart "
+                    "than watchdog_s hold and ease to neutral); --realtime drives them as recorded",
+                    ", ".join(hardware))  # fmt: skip
     results: list[FrameResult] = []
     enough = threading.Event()
     budget = _SetBudget(max_frames, lossless=fast)
@@ -436,9 +476,14 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         if getattr(preview, "on_estop", False) is None:  # the page's button stops this replay's sinks
             preview.on_estop = pipe.estop
     t0 = time.perf_counter()
-    pipe.start()
+    usr1, usr1_latched = _EstopOnSigusr1(pipe), False
     try:
+        pipe.start()
+        usr1.started()
         while not pipe.wait_done(0.2):
+            if usr1.tripped and not usr1_latched:
+                usr1_latched = True
+                log.warning("SIGUSR1: e-stop latched: the outputs are off for the rest of the replay (which goes on)")
             if enough.is_set() or pipe.source_errors:
                 break
             if stop is not None and stop.is_set():
@@ -446,7 +491,10 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     except KeyboardInterrupt:
         log.warning("interrupted: writing what was processed")
     finally:
-        pipe.stop(timeout=cfg.daemon.shutdown_timeout_s + (30.0 if fast else 0.0))
+        try:
+            pipe.stop(timeout=cfg.daemon.shutdown_timeout_s + (30.0 if fast else 0.0))
+        finally:
+            usr1()
     wall = time.perf_counter() - t0
     errors = pipe.source_errors
     if errors:
@@ -672,12 +720,6 @@ def main(args) -> int:
     names = args.names.split(",") if args.names else None
     cfg = replay_config(args.inputs, base, realtime=args.realtime, names=names, outputs=not args.no_outputs)
     _check_not_a_file_output(cfg, {"--out-poses": args.out_poses, "--out-recording": args.out_recording})
-    hw = [o.sink_name for o in cfg.outputs if o.enabled and o.kind in HARDWARE_KINDS]
-    if hw and not args.realtime:  # (a sink ticks at its rate_hz and takes the newest pose)
-        log.warning("replay --fast: the hardware output(s) %s get the poses at the pipeline's pace, not the "
-                    "recording's (faster or slower than they happened, slew-limited; poses further apart than "
-                    "watchdog_s hold and ease to neutral): --realtime plays the take to them at its speed",
-                    ", ".join(hw))  # fmt: skip
     calib = None
     if args.calib:
         calib = load_calibration_any(args.calib)

@@ -10,7 +10,7 @@ and knows its kind's start / safe-off sequences:
 | dynamixel | deg/rad/turns | Profile Velocity, Goal = Present, Torque Enable = 1 | Sync Write Torque Enable = 0 |
 | odrive    | turns | Set_Axis_State CLOSED_LOOP (8)          | Set_Axis_State IDLE (1)      |
 | cubemars  | rad   | enter MIT motor mode                    | exit motor mode              |
-| dbc       | any   | —                                       | — (last safe value stays)    |
+| dbc       | any   | —                                       | ``safe_off_signals`` frame, if any (else the last value stays) |
 
 Drivers are only ever called by :class:`mocapd.daemon.sinks.HardwareSink`,
 which passes every command through :mod:`mocapd.drivers.outputs.safety` and
@@ -38,7 +38,13 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.daemon.errors import ConfigError, DeviceIOError, DeviceNotAvailable, SafetyError
+from mocapd.daemon.errors import (
+    ConfigError,
+    DeviceError,
+    DeviceIOError,
+    DeviceNotAvailable,
+    SafetyError,
+)
 from mocapd.drivers.outputs import cubemars, dynamixel, maestro, odrive, ssc32
 
 log = logging.getLogger(__name__)
@@ -305,22 +311,84 @@ class LatestWins:
         return False
 
 
+# SocketCAN error classes (linux/can/error.h): the id of an error frame
+CAN_ERR_LOSTARB = 0x002
+CAN_ERR_BUSOFF = 0x040
+CAN_ERROR_CLASSES = ((0x001, "TX timeout"), (CAN_ERR_LOSTARB, "lost arbitration"),
+                     (0x004, "controller problem (error warning / passive, overflow)"),
+                     (0x008, "protocol violation"), (0x010, "transceiver status"),
+                     (0x020, "no ACK (no other node on the bus?)"), (CAN_ERR_BUSOFF, "bus-off"),
+                     (0x080, "bus error"), (0x100, "controller restarted"))
+
+
+# interfaces whose buses live in one process (python-can's virtual bus): no claim across processes
+UNCLAIMED_INTERFACES = ("virtual",)
+
+
+def claim_can_ids(interface: str, channel: str, ids) -> list:
+    """Claim the arbitration ids ``ids`` ((extended, id) pairs) this process sends on a bus,
+    for as long as the returned sockets stay open: one abstract Unix socket per id (Linux;
+    seen by every process of the machine's network namespace, whatever its /tmp or /run, a
+    systemd service's PrivateTmp and ProtectSystem included; gone with the process). An id
+    another process (a second mocapd: the daemon and a replay on one ODrive) holds is
+    DeviceNotAvailable: two senders interleave their commands on one node, and an e-stop
+    reaches one of them (the other's fault handling asked for closed loop again). Elsewhere
+    than Linux nothing is claimed."""
+    import socket
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return []
+    held = []
+    try:
+        for ext, fid in sorted(ids):
+            name = f"mocapd-can:{interface}:{channel}:{'x' if ext else 's'}{fid:x}"
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            held.append(s)
+            try:
+                s.bind("\0" + name)
+            except OSError as e:
+                if e.errno != errno.EADDRINUSE:
+                    raise
+                raise DeviceNotAvailable(f"CAN {interface}:{channel}: id 0x{fid:03x} is sent by another process (a "
+                                         "second mocapd: a daemon and a replay on one node?); two senders would "
+                                         "interleave their commands and an e-stop reach one of them") from e
+    except BaseException:
+        for s in held:
+            s.close()
+        raise
+    return held
+
+
 class CanLink:
-    """A python-can bus (``interface`` socketcan, virtual, slcan, ...) on ``channel``."""
+    """A python-can bus (``interface`` socketcan, virtual, slcan, ...) on ``channel``. Opening it
+    claims ``claim_ids`` (the ids its driver sends, :func:`claim_can_ids`) for this process."""
 
     def __init__(self, channel: str, interface: str, bitrate: int) -> None:
         self.channel, self.interface, self.bitrate = channel, interface, int(bitrate)
         self.bus = None
         self.frames_sent = 0
         self.bytes_sent = 0
+        self.error_frames = 0
+        self._errors_logged: set[int] = set()
+        self.claim_ids: set[tuple[bool, int]] = set()
+        self._claims: list = []
 
     def open(self) -> None:
         import can
 
+        if self.interface not in UNCLAIMED_INTERFACES and not self._claims:
+            self._claims = claim_can_ids(self.interface, self.channel, self.claim_ids)
         try:
             self.bus = can.Bus(channel=self.channel, interface=self.interface, bitrate=self.bitrate)
         except (can.CanError, OSError, ValueError, ImportError) as e:
+            self._release()
             raise DeviceNotAvailable(f"CAN {self.interface}:{self.channel}: {e}") from e
+
+    def _release(self) -> None:
+        claims, self._claims = self._claims, []
+        for s in claims:
+            s.close()
 
     @property
     def is_open(self) -> bool:
@@ -362,19 +430,43 @@ class CanLink:
         self.frames_sent += 1
         self.bytes_sent += len(data)
 
-    def receive(self, limit: int = 256) -> list:
-        """The frames waiting on the bus (never blocks; at most ``limit``)."""
+    def receive(self, limit: int | None = 256) -> list:
+        """The frames waiting on the bus (never blocks; at most ``limit``, None: all of them).
+        Error frames (python-can's SocketCAN bus receives them by default: their id is the
+        error class, their data its details) are no device's frames: they are left out, logged
+        (:meth:`_error_frame`), and a bus-off is a device fault."""
         import can
 
         if self.bus is None:
             raise DeviceIOError(f"CAN {self.channel} is not open")
         out = []
         try:
-            while len(out) < limit and (m := self.bus.recv(timeout=0)) is not None:
-                out.append(m)
+            while (limit is None or len(out) < limit) and (m := self.bus.recv(timeout=0)) is not None:
+                if m.is_error_frame:
+                    self._error_frame(m)
+                else:
+                    out.append(m)
         except (can.CanError, OSError, ValueError) as e:
             raise DeviceIOError(f"CAN {self.channel}: receive failed: {e}") from e
         return out
+
+    def _error_frame(self, m) -> None:
+        """An error frame: counted (``error_frames``); each class logged once for the link's life
+        (not at every reconnect: a node that is off brings "no ACK" at each one; lost
+        arbitration, a bus's ordinary business, at debug); a bus-off raises DeviceIOError: the
+        controller has stopped sending, and what was queued to go out (an e-stop's off among
+        it) may be lost."""
+        self.error_frames += 1
+        cls = m.arbitration_id
+        what = ", ".join(name for bit, name in CAN_ERROR_CLASSES if cls & bit) or f"class 0x{cls:03x}"
+        if cls & CAN_ERR_BUSOFF:
+            raise DeviceIOError(f"CAN {self.channel}: bus-off ({what}): the controller stopped sending (wiring, "
+                                "termination, bitrate, a node that floods errors); what was queued may be lost")
+        if cls not in self._errors_logged:
+            self._errors_logged.add(cls)
+            log.log(logging.DEBUG if cls == CAN_ERR_LOSTARB else logging.WARNING,
+                    "CAN %s: error frame: %s (data %s); further ones of this kind are counted, not logged",
+                    self.channel, what, bytes(m.data).hex(" "))  # fmt: skip
 
     def receive_until(self, timeout: float, done) -> list:
         """The frames that arrive until ``done(frames)`` says enough or ``timeout`` seconds pass."""
@@ -395,6 +487,7 @@ class CanLink:
                 b.shutdown()
             except Exception:
                 pass
+        self._release()
 
 
 # ---------------------------------------------------------------- link budget
@@ -672,6 +765,9 @@ REPLY_LATENCY_S = 0.02
 CAN_REPLY_WAIT_S = 0.05
 # how long a CAN frame may wait for room in the interface's TX queue before it is a fault
 SEND_TIMEOUT_S = 0.05
+# how long closing an ODrive link after a stop's IDLE waits for the nodes' heartbeats to say so
+# (the firmware's default heartbeat period is 100 ms)
+STOP_CONFIRM_S = 0.35
 
 # Dynamixel X series factory Return Delay Time (register 9 = 250, 2 us units): a servo answers
 # this long after the instruction packet ends
@@ -848,12 +944,27 @@ class _CanDriver(Driver):
     def frames(self, commands) -> list[tuple[int, bytes, bool]]:
         raise NotImplementedError
 
+    def open(self):
+        # the ids of the tick's frames are claimed for this process (CanLink.open)
+        neutral = np.array([c.neutral for c in self.channels], dtype=np.float64)
+        self.link.claim_ids = {(bool(ext), int(fid)) for fid, _, ext in self.frames(neutral)}
+        super().open()
+
     def send(self, commands, now):
         """Every frame of the tick (never skipped: python-can shows no queue to look at; a full
         TX queue is waited for, then a fault, in :meth:`CanLink.write`)."""
         for fid, data, ext in self.frames(commands):
             self.link.write(fid, data, ext)
         return True
+
+    def poll_status(self, now):
+        """Read what came on the bus since the last tick, and drop it: nothing reads a CAN
+        kind's frames between its position reads but this (a CubeMars answers every command;
+        other nodes send what they send), so they queued up, and the next read took the oldest
+        waiting as the device's state now (python-can's virtual bus keeps them all; a SocketCAN
+        socket the oldest few hundred). Error frames are logged, a bus-off is a fault
+        (:meth:`CanLink.receive`)."""
+        self.link.receive(None)
 
     def encode(self, commands):  # for budget(): total bits of one tick's frames
         raise NotImplementedError
@@ -881,6 +992,9 @@ class OdriveDriver(_CanDriver):
         self._seen: dict[int, float] = {}
         self._since: float | None = None  # sink time of the first poll after open / enable
         self._enabled = False
+        self._confirm = False  # a safe-off no poll has followed yet (close waits for its heartbeats)
+        self._off_at: float | None = None  # sink time of the first poll after the safe-off
+        self._idle_resent: dict[int, float] = {}  # node: when IDLE was last sent again to it
         self._held: list = []
         self.nodes = tuple(sorted({int(i) for i in self.index}))  # fixed for the driver's life
 
@@ -908,6 +1022,64 @@ class OdriveDriver(_CanDriver):
     def safe_off(self):
         self._state(odrive.AXIS_STATE_IDLE)
         self._enabled = False
+        self._off_at = None  # (sink time: set by the next poll_status)
+        self._idle_resent = {}
+        self._confirm = self.timeout > 0  # a close before the next poll waits for the heartbeats
+
+    def close(self):
+        """After a safe-off no poll followed (a clean stop): the nodes' next heartbeats are
+        waited for, at most :data:`STOP_CONFIRM_S`, and IDLE sent again to one that still says
+        closed loop (one lost on its way left the node powered after mocapd exited); then
+        the link closes."""
+        if self._confirm and self.link.is_open:
+            try:
+                self._confirm_off(STOP_CONFIRM_S)
+            except DeviceError as e:  # the link is closed whatever happens
+                log.debug("output %s: no heartbeat read after the off: %s", self.cfg.sink_name, e)
+        self._confirm = False
+        super().close()
+
+    def _confirm_off(self, wait_s: float) -> None:
+        self.link.receive(None)  # from before the off
+        t0 = time.monotonic()
+        sent = dict.fromkeys(self.nodes, t0)  # when IDLE last went to each node
+        pending, warned = set(self.nodes), False
+        while pending and time.monotonic() - t0 < wait_s:
+            got = self.link.receive(None)
+            now = time.monotonic()
+            for m in got:
+                hb = odrive.parse_heartbeat(m.arbitration_id, bytes(m.data)) if not m.is_extended_id else None
+                if hb is None or hb.node_id not in pending or now - sent[hb.node_id] < 0.01:
+                    continue  # (a heartbeat so soon after the IDLE may have left before it came)
+                if hb.axis_state != odrive.AXIS_STATE_CLOSED_LOOP:
+                    pending.discard(hb.node_id)
+                    continue
+                if not warned:
+                    log.warning("output %s: ODrive node %d still in closed loop after the stop's IDLE: sent again",
+                                self.cfg.sink_name, hb.node_id)  # fmt: skip
+                    warned = True
+                self.link.write(odrive.arbitration_id(hb.node_id, odrive.SET_AXIS_STATE),
+                                odrive.set_axis_state(odrive.AXIS_STATE_IDLE))
+                sent[hb.node_id] = now
+            if not got:
+                time.sleep(0.002)
+
+    def _idle_again(self, n: int, now: float) -> None:
+        """Off (e-stop, stop) and node ``n``'s heartbeat, sent after the off, says closed loop:
+        the IDLE did not reach it (lost on its way: a TX queue flushed at a bus-off). It is
+        sent again at each such heartbeat; still in closed loop ``heartbeat_timeout_s`` after
+        the off, it is a device fault (reported; the reconnect sends the off again)."""
+        if self._off_at is None or self._seen[n] <= max(self._off_at, self._idle_resent.get(n, -math.inf)):
+            return  # a heartbeat from before the off, or before the last IDLE sent again
+        if n not in self._idle_resent:
+            log.warning("output %s: ODrive node %d still in closed loop under the e-stop or stop: "
+                        "Set_Axis_State IDLE sent again", self.cfg.sink_name, n)  # fmt: skip
+        self._idle_resent[n] = now
+        self.link.write(odrive.arbitration_id(n, odrive.SET_AXIS_STATE), odrive.set_axis_state(odrive.AXIS_STATE_IDLE))
+        if now - self._off_at > self.timeout:
+            raise DeviceIOError(f"ODrive node {n} stays in closed loop {now - self._off_at:.2f} s after it was asked "
+                                "for IDLE (e-stop or stop): it takes no Set_Axis_State (CAN Simple off, or "
+                                "its axis id)")
 
     def fault_detect_s(self) -> float:
         return max(self.timeout, 0.0)  # a missing heartbeat, or not in closed loop, after this
@@ -916,6 +1088,10 @@ class OdriveDriver(_CanDriver):
         """Get_Encoder_Estimates per node, asked for by a remote frame (RTR); the cyclic ones
         count too. A node silent within the wait, or NaN: NaN. The other frames that come
         meanwhile (heartbeats) are kept for the next :meth:`poll_status`."""
+        # what waited on the bus is from before the request (cyclic estimates from before an
+        # e-stop, with heartbeat_timeout_s = 0 all of them since the connect): not where the
+        # axes are now. Its heartbeats are kept for poll_status
+        waiting = self._held + self.link.receive(None)
         for n in self.nodes:
             self.link.write(odrive.arbitration_id(n, odrive.GET_ENCODER_ESTIMATES), b"", remote_dlc=8)
         pos: dict[int, float] = {}
@@ -931,16 +1107,21 @@ class OdriveDriver(_CanDriver):
             seen = len(frames)
             return len(pos) >= len(self.nodes)
 
-        self._held = self.link.receive_until(CAN_REPLY_WAIT_S, done)
+        got = self.link.receive_until(CAN_REPLY_WAIT_S, done)
+        self._held = [m for m in waiting if odrive.split_id(m.arbitration_id)[1] == odrive.HEARTBEAT] + got
         return np.array([pos.get(int(i), np.nan) for i in self.index], dtype=np.float64)
 
     def poll_status(self, now):
+        self._confirm = False  # (the e-stop's off: its heartbeats are checked here, _idle_again)
+        held, self._held = self._held, []
+        frames = held + self.link.receive(None)  # all of it: none left to go stale
         if self.timeout <= 0:
             return
         if self._since is None:
             self._since = now
-        held, self._held = self._held, []
-        for m in held + self.link.receive():
+        if not self._enabled and self._off_at is None:
+            self._off_at = now  # heartbeats read from the next tick on were sent after the off
+        for m in frames:
             hb = odrive.parse_heartbeat(m.arbitration_id, bytes(m.data)) if not m.is_extended_id else None
             if hb is not None and hb.node_id in self.nodes:
                 self.heartbeats[hb.node_id] = hb
@@ -948,6 +1129,8 @@ class OdriveDriver(_CanDriver):
         where = "ODrive node"
         for n in self.nodes:
             hb = self.heartbeats.get(n)
+            if not self._enabled and hb is not None and hb.axis_state == odrive.AXIS_STATE_CLOSED_LOOP:
+                self._idle_again(n, now)
             if hb is not None and hb.axis_error:
                 raise DeviceIOError(f"{where} {n} reports axis error 0x{hb.axis_error:08x} ({hb.state_name}); "
                                     "clear it on the ODrive (odrivetool or Clear_Errors)")
@@ -962,11 +1145,54 @@ class OdriveDriver(_CanDriver):
 
 
 class CubemarsDriver(_CanDriver):
+    """MIT commands per motor. A motor answers every frame it gets with its state; with
+    ``reply_timeout_s`` > 0 one in motor mode that answers none for that long (no power, a
+    wrong id or bitrate) is a fault: the sink reports it and reconnects, which enters motor
+    mode again (a motor back from a power loss is in rest mode, limp, and ignores commands)."""
+
     kind = "cubemars"
 
     def __init__(self, cfg, config_dir=None):
         super().__init__(cfg, config_dir)
         self.ranges = cubemars.MitRanges(*cfg.mit_ranges)
+        self.timeout = float(getattr(cfg, "reply_timeout_s", 0.0))
+        self.ids = tuple(sorted({int(i) for i in self.index}))
+        self._seen: dict[int, float] = {}
+        self._since: float | None = None
+        self._enabled = False
+        self._answered: set[int] | None = None  # the motors that answered the last enter (read_positions)
+
+    def open(self):
+        super().open()
+        self._seen, self._since, self._enabled, self._answered = {}, None, False, None
+
+    def fault_detect_s(self) -> float:
+        return max(self.timeout, 0.0)
+
+    def poll_status(self, now):
+        """The replies since the last tick (read and dropped, so none go stale); in motor mode a
+        motor none came from for ``reply_timeout_s``, or that did not answer enter motor mode
+        (:meth:`read_positions`) that long ago, is a DeviceIOError."""
+        frames = self.link.receive(None)
+        if self.timeout <= 0 or not self._enabled:
+            return
+        if self._since is None:
+            self._since = now
+        # a motor that did not answer enter motor mode did not get it (off, or booting): it ignores
+        # the commands, and answers them once it is up in rest mode, so its silence ends
+        late = sorted(set(self.ids) - self._answered) if self._answered is not None else []
+        if late and now - self._since > self.timeout:
+            raise DeviceIOError(f"CubeMars motor {late[0]}: no reply to enter motor mode (power, motor id, CAN "
+                                "bitrate): it ignores commands until it gets one")
+        for m in frames:
+            r = None if m.is_extended_id or m.is_remote_frame else cubemars.unpack_reply(bytes(m.data), self.ranges)
+            if r is not None and r[0] in self.ids:
+                self._seen[r[0]] = now
+        for i in self.ids:
+            last = max(self._seen.get(i, self._since), self._since)
+            if now - last > self.timeout:
+                raise DeviceIOError(f"CubeMars motor {i}: no reply to its commands for {now - last:.2f} s (power, "
+                                    "motor id, CAN bitrate; reply_timeout_s = 0 stops checking)")
 
     def frames(self, commands):
         return [(int(i), cubemars.pack_command(float(v), 0.0, self.cfg.mit_kp, self.cfg.mit_kd, 0.0, self.ranges),
@@ -990,8 +1216,14 @@ class CubemarsDriver(_CanDriver):
                                   f"(mit_ranges[{k}])")
 
     def enable(self):
+        """Enter motor mode. What waits on the bus is dropped first: the motors' replies to
+        what was sent before (their state then), which :meth:`read_positions` would take for
+        their state now (a motor that sagged under the e-stop was commanded back, at kp, to
+        where it had been)."""
+        self.link.receive(None)
         for i in self.index:
             self.link.write(int(i), cubemars.ENTER_MOTOR_MODE)
+        self._enabled, self._since, self._answered = True, None, None
 
     def read_positions(self):
         """The motors answer the enter-motor-mode command (sent by :meth:`enable`) with their
@@ -1009,11 +1241,20 @@ class CubemarsDriver(_CanDriver):
             return len(pos) >= len(ids)
 
         self.link.receive_until(CAN_REPLY_WAIT_S, done)
+        self._answered = set(pos)
         return np.array([pos.get(int(i), np.nan) for i in self.index], dtype=np.float64)
 
     def safe_off(self):
         for i in self.index:
             self.link.write(int(i), cubemars.EXIT_MOTOR_MODE)
+        self._enabled = False
+
+
+# a DBC signal's unit string (lower case) -> the channel unit it is: a channel in another one is
+# a config error (a signal in no unit of these is not compared)
+DBC_UNITS = {"deg": "deg", "degree": "deg", "degrees": "deg", "°": "deg", "rad": "rad", "radian": "rad",
+             "radians": "rad", "turn": "turns", "turns": "turns", "rev": "turns", "us": "us", "µs": "us",
+             "μs": "us"}
 
 
 class DbcDriver(_CanDriver):
@@ -1027,12 +1268,24 @@ class DbcDriver(_CanDriver):
         if not p.is_absolute() and config_dir is not None:
             p = Path(config_dir) / p
         self.encoder = DbcEncoder(p, cfg.message, [c.signal for c in self.channels], cfg.static_signals)
+        self.off_signals = dict(getattr(cfg, "safe_off_signals", None) or {})
+        unknown = sorted(set(self.off_signals) - {s.name for s in self.encoder.msg.signals})
+        if unknown:
+            raise ConfigError(f"output {cfg.sink_name}: safe_off_signals {unknown}: message {cfg.message!r} in "
+                              f"{p.name} has no such signal")
+        self._last_sent = np.array([c.neutral for c in self.channels], dtype=np.float64)
         n = self.encoder.msg.length
         if n > 8 or self.encoder.msg.is_fd:  # CanLink sends classic frames (a bus without FD refuses them)
             raise ConfigError(f"output {cfg.sink_name}: message {cfg.message!r} in {p.name} is a "
                               f"{'CAN FD' if self.encoder.msg.is_fd else str(n) + '-byte'} frame: a dbc output "
                               "sends classic CAN frames, 8 data bytes at most")
         for c in self.channels:
+            sig_unit = (self.encoder.msg.get_signal_by_name(c.signal).unit or "").strip()
+            known = DBC_UNITS.get(sig_unit.lower())
+            if known is not None and known != c.unit:
+                raise ConfigError(f"output {cfg.sink_name}: channel {c.name!r} is in {c.unit} but signal {c.signal} "
+                                  f"in {p.name} is in {sig_unit!r}: its commands would be sent in the wrong unit "
+                                  f"(give the channel unit = \"{known}\")")
             lo, hi = self.encoder.signal_range(c.signal)
             if lo is not None and (c.min < lo or c.max > hi):
                 raise ConfigError(f"output {cfg.sink_name}: channel {c.name!r} limits [{c.min}, {c.max}] exceed "
@@ -1040,6 +1293,26 @@ class DbcDriver(_CanDriver):
 
     def frames(self, commands):
         return [(self.encoder.frame_id, self.encoder.encode(commands), self.encoder.is_extended_id)]
+
+    def validate(self) -> None:
+        super().validate()
+        try:
+            self.encoder.encode(self._last_sent, self.off_signals)
+        except SafetyError as e:
+            raise ConfigError(f"output {self.cfg.sink_name}: safe_off_signals {self.off_signals} cannot be sent: "
+                              f"{e}") from e
+
+    def send(self, commands, now):
+        sent = super().send(commands, now)
+        self._last_sent = np.array(commands, dtype=np.float64)
+        return sent
+
+    def safe_off(self):
+        """With ``safe_off_signals``: one frame, the last command sent (neutral before any) with
+        those signals set (a head's Enable = 0); without: nothing (the device keeps its last frame)."""
+        if self.off_signals:
+            self.link.write(self.encoder.frame_id, self.encoder.encode(self._last_sent, self.off_signals),
+                            self.encoder.is_extended_id)
 
 
 DRIVERS: dict[str, type[Driver]] = {
