@@ -14,3 +14,13 @@ Importing this package does not import torch; the submodules do:
 """
 
 from __future__ import annotations
+
+
+def free_space(folder) -> str:
+    """"N MB free" on the file system of folder (what a job's failed write tells the user)."""
+    import shutil
+
+    try:
+        return f"{shutil.disk_usage(folder).free / 1e6:.1f} MB free"
+    except OSError:
+        return "free space unknown"

@@ -21,6 +21,8 @@ metadata record's time, device and source path, the npz's zip timestamps).
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import logging
 import os
@@ -33,6 +35,7 @@ import cv2
 import numpy as np
 
 from mocapd.daemon.errors import RecordingError
+from mocapd.fitting.anerf import free_space
 from mocapd.fitting.anerf.scene import (
     RefineScene,
     estimate_background,
@@ -326,31 +329,51 @@ def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None,
     work = out_dir / f".{stem}.refined.npz.work"
     shutil.rmtree(work, ignore_errors=True)
     journal_of(npz).unlink(missing_ok=True)  # an earlier version's journal beside it (the folder is locked)
-    work.mkdir()
-    aw = AmassWriter(work / npz.name, fps=fps)
     bvh_tmp = out_dir / f"{stem}.refined.bvh.tmp"
     bvh_tmp.unlink(missing_ok=True)  # one a kill left
-    bw = BvhWriter(bvh_tmp, fps=fps)
-    for p in poses:
-        aw.write(p)
-        bw.write(p)
-    aw.close()
-    bw.close()
-    if aw.path.exists():
-        os.replace(aw.path, npz)
-        files["amass"] = str(npz)
-    else:  # no finite pose: no take (and no stale one of an earlier run named as this one's)
-        npz.unlink(missing_ok=True)
-    shutil.rmtree(work, ignore_errors=True)
-    if bvh_tmp.exists():
-        os.replace(bvh_tmp, out_dir / f"{stem}.refined.bvh")
-        files["bvh"] = str(out_dir / f"{stem}.refined.bvh")
-    else:
-        (out_dir / f"{stem}.refined.bvh").unlink(missing_ok=True)
-    if recording is not None and input_kind(recording) == "mcap":  # by content: any name
-        dst = out_dir / f"{stem}.refined.mcap"
-        copy_with_refined(recording, dst, poses, meta or {})
-        files["mcap"] = str(dst)
+    aw = bw = None
+    try:
+        work.mkdir()
+        aw = AmassWriter(work / npz.name, fps=fps)
+        bw = BvhWriter(bvh_tmp, fps=fps)
+        for p in poses:
+            aw.write(p)
+            bw.write(p)
+        aw.close()
+        bw.close()
+        if aw.path.exists():
+            os.replace(aw.path, npz)
+            files["amass"] = str(npz)
+        else:  # no finite pose: no take (and no stale one of an earlier run named as this one's)
+            npz.unlink(missing_ok=True)
+        shutil.rmtree(work, ignore_errors=True)
+        if bvh_tmp.exists():
+            os.replace(bvh_tmp, out_dir / f"{stem}.refined.bvh")
+            files["bvh"] = str(out_dir / f"{stem}.refined.bvh")
+        else:
+            (out_dir / f"{stem}.refined.bvh").unlink(missing_ok=True)
+        if recording is not None and input_kind(recording) == "mcap":  # by content: any name
+            dst = out_dir / f"{stem}.refined.mcap"
+            copy_with_refined(recording, dst, poses, meta or {})
+            files["mcap"] = str(dst)
+    except (OSError, RecordingError) as e:
+        for w in (aw, bw):  # (their files are scratch: removed below)
+            with contextlib.suppress(Exception):
+                if w is not None:
+                    w.close()
+        shutil.rmtree(work, ignore_errors=True)
+        bvh_tmp.unlink(missing_ok=True)
+        cause = e
+        while not isinstance(cause, OSError) and cause.__cause__ is not None:  # the writer's OSError
+            cause = cause.__cause__
+        if not isinstance(cause, OSError) or cause.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            raise
+        # a full disk: the writers' own advice (a live take's journal, "mocapd recover") is
+        # not this job's; its poses are in the checkpoint, and the job run again writes them
+        again = f"mocapd refine {recording} --out {out_dir}" if recording is not None else "the job"
+        raise RecordingError(f"{out_dir}: cannot write the refined poses ({cause.strerror}); "
+                             f"{free_space(out_dir)} there; the checkpoint is kept: make room, then {again} "
+                             "(with the job's settings) writes them without training again") from e
     return files
 
 

@@ -369,11 +369,25 @@ class ANeRFTrainer:
         }
 
     def save_checkpoint(self) -> None:
+        """Atomic (a temporary file, then rename). A write that fails (a full disk: torch's
+        zip writer says so as a RuntimeError, not an OSError) removes the temporary file,
+        keeps the previous checkpoint, and is a RecordingError naming the file and the room left."""
         tmp = self.ckpt_path.with_suffix(".tmp")
-        torch.save(self.state_dict(), tmp)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, self.ckpt_path)
+        try:
+            torch.save(self.state_dict(), tmp)
+            with open(tmp, "rb") as fh:
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.ckpt_path)
+            return
+        except (OSError, RuntimeError) as e:
+            why = e.strerror if isinstance(e, OSError) and e.strerror else "the write stopped short: is the disk full?"
+        # (out of the except block: its traceback held torch's writer and the file open)
+        tmp.unlink(missing_ok=True)  # a partial file holds the room a retry needs
+        from mocapd.daemon.errors import RecordingError
+        from mocapd.fitting.anerf import free_space
+
+        raise RecordingError(f"{self.ckpt_path}: cannot write the checkpoint ({why}); "
+                             f"{free_space(self.out)} in {self.out}")
 
     @functools.cached_property
     def _scene_key(self) -> dict:

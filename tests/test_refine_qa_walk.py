@@ -1,0 +1,85 @@
+"""QA walk of `mocapd refine` (a user's take through a job, the worker and the outputs):
+a full disk, a missing torch, what the report says about the photometric loss."""
+
+from __future__ import annotations
+
+import resource
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
+
+sys.path.insert(0, str(Path(__file__).parent))
+from refine_helpers import refine_cfg, toy_scene_file  # noqa: E402
+
+pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
+
+TINY = {"iters": 6, "n_rays": 48, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 0,
+        "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
+
+
+@pytest.fixture(scope="module")
+def scene_file(tmp_path_factory):
+    return toy_scene_file(tmp_path_factory.mktemp("scene"), n_frames=3, n_cameras=2, size_wh=(20, 20))
+
+
+def _small_files(limit: int):
+    """preexec_fn: files of the child stop growing at ``limit`` bytes (EFBIG, as a full disk
+    stops them with ENOSPC: torch's writer fails alike), SIGXFSZ ignored so the write fails."""
+    def apply():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+    return apply
+
+
+def test_a_checkpoint_that_does_not_fit_on_the_disk_is_named_and_leaves_no_partial_file(tmp_path, scene_file):
+    out = tmp_path / "job"
+    r = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "refine", str(scene_file), "--out", str(out),
+                        "--device", "cpu", "--iters", "2", "--no-progress"], capture_output=True, text=True,
+                       timeout=300, preexec_fn=_small_files(64_000))
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr, r.stderr
+    assert str(out / "checkpoint.pt") in r.stderr and "cannot write" in r.stderr, r.stderr
+    assert "free" in r.stderr, r.stderr  # says how much room there is
+    # the partial file would hold the room a retry needs (and the job, which wrote nothing,
+    # leaves no folder it made)
+    assert not out.exists() or sorted(p.name for p in out.iterdir()) == ["job.lock"]
+
+
+def test_refined_poses_that_do_not_fit_on_the_disk_say_to_run_the_job_again(tmp_path, scene_file, monkeypatch):
+    """A full disk while the AMASS take is written: the job names its folder and says the
+    checkpoint is kept (not the AMASS writer's "mocapd recover", meant for a live take's
+    journal), leaves no scratch files, and the same job run again writes the outputs."""
+    import errno
+    import os
+
+    from mocapd.daemon.errors import RecordingError
+    from mocapd.fitting.anerf.job import run_job
+
+    out = tmp_path / "job"
+    cfg = refine_cfg(tmp_path)
+    ref = run_job(scene_file, out, cfg, overrides=TINY, show_progress=False)
+    for f in ref["files"].values():
+        Path(f).unlink()
+    real_write = os.write
+
+    def full_disk_write(fd, data):  # the folder's file system is full; every other one is not
+        if os.readlink(f"/proc/self/fd/{fd}").startswith(str(out)):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", full_disk_write)
+    with pytest.raises(RecordingError) as e:
+        run_job(scene_file, out, cfg, overrides=TINY, show_progress=False)
+    msg = str(e.value)
+    assert "No space left on device" in msg and str(out) in msg and "free" in msg, msg
+    assert "mocapd recover" not in msg and "again" in msg, msg
+    assert not list(out.glob(".*.work")) and not list(out.glob("*.tmp")), sorted(p.name for p in out.iterdir())
+    assert (out / "checkpoint.pt").exists()
+    monkeypatch.setattr(os, "write", real_write)
+    res = run_job(scene_file, out, cfg, overrides=TINY, show_progress=False)
+    assert res["finished"] and all(Path(f).exists() for f in res["files"].values())
