@@ -82,6 +82,20 @@ def _stop_on_signals(stop: threading.Event):
             signal.signal(s, h)
 
 
+def _require_torch() -> None:
+    """A job needs PyTorch (the ``refine`` extra); without it a MocapError saying what to
+    install, not an ImportError's traceback (``submit`` and ``status`` need no torch)."""
+    try:
+        import torch  # noqa: F401
+    except ImportError as e:
+        from mocapd.daemon.errors import MocapError
+
+        raise MocapError(f"A-NeRF refinement needs PyTorch, which does not import here ({e}): install the "
+                         "refine extra (pip install 'mocapd[refine]'; after make setup REFINE=0: "
+                         "rm .venv/.mocapd-installed && make setup); "
+                         "`mocapd refine submit` and `status` work without it") from e
+
+
 def main(args) -> int:
     from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, job_state, status_lines
 
@@ -114,6 +128,7 @@ def main(args) -> int:
         return 0
     if args.target == "worker":
         if cfg.backend == "local":  # checked by RefineWorker.run too; here named where it came from
+            _require_torch()  # (a Ray worker hands its jobs on: the cluster needs torch)
             from mocapd.fitting.anerf.trainer import pick_device
 
             pick_device(cfg.device, "--device" if args.device else "refine.device")
@@ -123,6 +138,7 @@ def main(args) -> int:
         print(f"refine worker: {n} job(s)")
         return 0
     # foreground job
+    _require_torch()
     from mocapd.fitting.anerf.job import output_stem, run_job
     from mocapd.fitting.anerf.trainer import pick_device
 

@@ -83,3 +83,35 @@ def test_refined_poses_that_do_not_fit_on_the_disk_say_to_run_the_job_again(tmp_
     monkeypatch.setattr(os, "write", real_write)
     res = run_job(scene_file, out, cfg, overrides=TINY, show_progress=False)
     assert res["finished"] and all(Path(f).exists() for f in res["files"].values())
+
+
+_NO_TORCH = """
+import sys
+class NoTorch:  # this machine as `make setup REFINE=0` leaves it
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+sys.meta_path.insert(0, NoTorch())
+from mocapd.daemon.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("action", ["foreground", "worker"])
+def test_without_torch_refine_says_what_to_install(tmp_path, scene_file, action):
+    (tmp_path / "c.toml").write_text(f'[refine]\nqueue_dir = "{tmp_path / "q"}"\n')
+    args = [str(scene_file), "--out", str(tmp_path / "job")] if action == "foreground" else ["worker", "--once"]
+    r = subprocess.run([sys.executable, "-c", _NO_TORCH, "refine", *args, "-c", str(tmp_path / "c.toml")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and "PyTorch" in r.stderr and "mocapd[refine]" in r.stderr, r.stderr
+    assert not (tmp_path / "job").exists()
+
+
+def test_without_torch_a_recording_is_still_queued_and_the_queue_listed(tmp_path, scene_file):
+    (tmp_path / "c.toml").write_text(f'[refine]\nqueue_dir = "{tmp_path / "q"}"\n')
+    for args in (["submit", str(scene_file)], ["status"]):
+        r = subprocess.run([sys.executable, "-c", _NO_TORCH, "refine", *args, "-c", str(tmp_path / "c.toml")],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert "pending" in r.stdout and str(scene_file) in r.stdout
