@@ -320,8 +320,10 @@ def status_lines(queue_dir: str | Path) -> list[str]:
                      f"poses {'on' if st.get('pose_active') else 'off'}")
     r = st.get("last_result")
     if isinstance(r, dict):
+        photo = (f", photometric L1 {_num(r.get('photo_first'), '.4f')} -> {_num(r.get('photo_final'), '.4f')}"
+                 if r.get("photo_first") is not None else "")  # (a status of an older worker has none)
         lines.append(f"refine: last {r.get('job')}: PSNR {_num(r.get('psnr_box_db'), '.1f')} dB, "
-                     f"pose change {_num(r.get('mean_joint_mm'), '.1f')} mm")
+                     f"pose change {_num(r.get('mean_joint_mm'), '.1f')} mm{photo}")
     f = st.get("last_failure")
     if isinstance(f, dict):
         lines.append(f"refine: last failure {f.get('job')}: {f.get('error')}")
@@ -522,7 +524,8 @@ class RefineWorker:
         rep = res.get("report", {})
         self.queue.write_status(state="idle", job=None, last_result={
             "job": job.id, "psnr_box_db": rep.get("psnr_box_db"),
-            "mean_joint_mm": rep.get("pose_change", {}).get("mean_joint_mm"), "files": res.get("files")})
+            "mean_joint_mm": rep.get("pose_change", {}).get("mean_joint_mm"), "photo_first": rep.get("photo_first"),
+            "photo_final": rep.get("photo_final"), "files": res.get("files")})
         log.info("refined %s: %s", job.id, res.get("files"))
         return done
 

@@ -334,7 +334,8 @@ def test_worker_status_and_the_done_record(tmp_path):
         "state": "running", "job": jid, "step": 3, "total": 6, "loss": 0.5, "psnr": 21.0, "pose_active": True}
     st = q.read_status()
     assert st["state"] == "stopped" and st["counts"] == {"pending": 0, "running": 0, "done": 1, "failed": 0}
-    assert st["last_result"] == {"job": jid, "psnr_box_db": 25.0, "mean_joint_mm": 7.5, "files": {"bvh": "x.bvh"}}
+    assert st["last_result"] == {"job": jid, "psnr_box_db": 25.0, "mean_joint_mm": 7.5, "photo_first": None,
+                                 "photo_final": None, "files": {"bvh": "x.bvh"}}
     assert q.result(jid) == res
 
 

@@ -3,6 +3,7 @@ a full disk, a missing torch, what the report says about the photometric loss.""
 
 from __future__ import annotations
 
+import json
 import resource
 import signal
 import subprocess
@@ -115,3 +116,36 @@ def test_without_torch_a_recording_is_still_queued_and_the_queue_listed(tmp_path
                            capture_output=True, text=True, timeout=120)
         assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
     assert "pending" in r.stdout and str(scene_file) in r.stdout
+
+
+def test_the_report_says_whether_the_photometric_loss_went_down(tmp_path, scene_file):
+    """The total loss also holds the mask bootstrap (fading out) and the pose priors: the
+    report gives the photometric term on its own, first and last, and the worker's status says it."""
+    import numpy as np
+
+    from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines
+
+    cfg = refine_cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    q.submit(scene_file, {"overrides": {"iters": 4}})
+    from mocapd.daemon.refine_queue import LocalBackend
+
+    class Tiny(LocalBackend):  # the worker's own backend, at test size
+        def run(self, job, out_dir, progress, should_stop=None):
+            from mocapd.fitting.anerf.job import run_job
+
+            return run_job(job.input, out_dir, self.cfg, progress=progress, show_progress=False,
+                           overrides={**TINY, "w_mask": 0.5}, should_stop=should_stop)
+
+    RefineWorker(cfg, q, backend=Tiny(cfg)).run(once=True)
+    (done,) = q.jobs("done")
+    rep = json.loads((q.out_dir(done) / "report.json").read_text())
+    ck = __import__("torch").load(q.out_dir(done) / "checkpoint.pt", weights_only=True)
+    hist = ck["history"].numpy()
+    k = min(len(hist), 20)
+    assert rep["photo_first"] == pytest.approx(float(hist[:k, 2].mean()))
+    assert rep["photo_final"] == pytest.approx(float(hist[-k:, 2].mean()))
+    assert rep["psnr_train_first_db"] == pytest.approx(float(hist[:k, 3].mean()))
+    assert np.isfinite([rep["photo_first"], rep["photo_final"]]).all()
+    line = next(x for x in status_lines(cfg.queue_dir) if x.startswith("refine: last "))
+    assert f"photometric L1 {rep['photo_first']:.4f} -> {rep['photo_final']:.4f}" in line, line

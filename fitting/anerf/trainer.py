@@ -598,6 +598,10 @@ class ANeRFTrainer:
             "iters": self.step,
             "loss_first": float(hist[: min(len(hist), 20), 1].mean()) if len(hist) else math.nan,
             "loss_final": float(last[:, 1].mean()) if len(hist) else math.nan,
+            # the photometric L1 alone (the loss above also holds the fading mask bootstrap and the priors)
+            "photo_first": float(hist[: min(len(hist), 20), 2].mean()) if len(hist) else math.nan,
+            "photo_final": float(last[:, 2].mean()) if len(hist) else math.nan,
+            "psnr_train_first_db": float(hist[: min(len(hist), 20), 3].mean()) if len(hist) else math.nan,
             "psnr_train_final_db": float(last[:, 3].mean()) if len(hist) else math.nan,
             "psnr_box_db": self.eval_psnr(),
             "pose_active_from": self.pose_active_from,
