@@ -149,3 +149,18 @@ def test_the_report_says_whether_the_photometric_loss_went_down(tmp_path, scene_
     assert np.isfinite([rep["photo_first"], rep["photo_final"]]).all()
     line = next(x for x in status_lines(cfg.queue_dir) if x.startswith("refine: last "))
     assert f"photometric L1 {rep['photo_first']:.4f} -> {rep['photo_final']:.4f}" in line, line
+
+
+def test_a_take_of_mocapd_record_says_how_to_fit_poses_to_it_first(tmp_path):
+    """`mocapd record` writes frames only: refining its take names the replay that fits poses."""
+    from mocapd.daemon.errors import RecordingError
+    from mocapd.fitting.anerf.job import run_job
+    from mocapd.fitting.toy_body import make_toy_body
+    from tests.test_refine_qa_inputs import make_recording
+
+    body = make_toy_body()
+    path = make_recording(tmp_path / "take.mcap", body, poses=False)
+    with pytest.raises(RecordingError) as e:
+        run_job(path, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=body, show_progress=False)
+    msg = str(e.value)
+    assert "no poses on /pose" in msg and f"mocapd replay {path} --out-poses" in msg and "--out-recording" in msg, msg

@@ -88,6 +88,12 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     if not poses:
         what = f"none of its {n_all} poses on {pose_topic} is tracked and finite" if n_all else \
             f"no poses on {pose_topic} to refine"
+        if not n_all and index.cameras:  # frames only, as `mocapd record` writes a take
+            p = Path(path)
+            fitted = p.with_name(output_stem(p) + ".fitted.mcap")
+            what += (f" (it holds camera frames only, as `mocapd record` writes them: `mocapd replay {p} "
+                     f"--out-poses {p.with_name(output_stem(p) + '.poses.npz')} --out-recording {fitted}` "
+                     f"fits poses to them; refine {fitted})")
         raise RecordingError(f"{path}: {what}{cut}")
     if stride > 1:
         poses = poses[::stride]
