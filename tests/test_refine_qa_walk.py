@@ -164,3 +164,18 @@ def test_a_take_of_mocapd_record_says_how_to_fit_poses_to_it_first(tmp_path):
         run_job(path, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=body, show_progress=False)
     msg = str(e.value)
     assert "no poses on /pose" in msg and f"mocapd replay {path} --out-poses" in msg and "--out-recording" in msg, msg
+
+
+def test_a_recording_without_calibration_says_how_to_give_it_one(tmp_path):
+    from mocapd.daemon.errors import RecordingError
+    from mocapd.fitting.anerf.job import run_job
+    from mocapd.fitting.toy_body import make_toy_body
+    from tests.test_refine_qa_inputs import make_recording
+
+    body = make_toy_body()
+    path = make_recording(tmp_path / "take.mcap", body, calibrated=())
+    with pytest.raises(RecordingError) as e:
+        run_job(path, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=body, show_progress=False)
+    msg = str(e.value)
+    assert "none of its cameras (cam0, cam1) has a calibration" in msg, msg
+    assert f"mocapd replay {path} --calib" in msg and "--out-recording" in msg, msg

@@ -136,7 +136,12 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
         per_cam.append(n)
     if not cams:
         if not any(rec.calibration.get(n) is not None for n in names):
-            raise RecordingError(f"{path}: none of its cameras ({', '.join(names)}) has a calibration{cut}")
+            p = Path(path)
+            fitted = p.with_name(output_stem(p) + ".fitted.mcap")
+            raise RecordingError(f"{path}: none of its cameras ({', '.join(names)}) has a calibration{cut} "
+                                 f"(`mocapd replay {p} --calib CALIBRATION --out-poses "
+                                 f"{p.with_name(output_stem(p) + '.poses.npz')} --out-recording {fitted}` "
+                                 f"fits it again with one and records it; refine {fitted})")
         raise RecordingError(f"{path}: poses are in {frame_kind}, which no camera matches")
     C = len(cams)
     W, H = cams[0].size_wh
