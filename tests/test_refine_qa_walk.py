@@ -142,7 +142,11 @@ def test_the_report_says_whether_the_photometric_loss_went_down(tmp_path, scene_
     rep = json.loads((q.out_dir(done) / "report.json").read_text())
     ck = __import__("torch").load(q.out_dir(done) / "checkpoint.pt", weights_only=True)
     hist = ck["history"].numpy()
-    k = min(len(hist), 20)
+    k = max(1, min(20, len(hist) // 2))  # (a short run: first and final steps do not overlap)
+    assert len(hist) == 6 and k == 3
+    assert rep["loss_first"] == pytest.approx(float(hist[:k, 1].mean()))
+    assert rep["loss_final"] == pytest.approx(float(hist[-k:, 1].mean()))
+    assert rep["psnr_train_final_db"] == pytest.approx(float(hist[-k:, 3].mean()))
     assert rep["photo_first"] == pytest.approx(float(hist[:k, 2].mean()))
     assert rep["photo_final"] == pytest.approx(float(hist[-k:, 2].mean()))
     assert rep["psnr_train_first_db"] == pytest.approx(float(hist[:k, 3].mean()))

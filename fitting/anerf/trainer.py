@@ -593,15 +593,16 @@ class ANeRFTrainer:
         R0 = rotvec_to_rotmat_np(self.scene.pose_aa)
         cosang = np.clip((np.einsum("fjab,fjab->fj", R1, R0) - 1) / 2, -1, 1)
         hist = np.asarray(self.history)
-        last = hist[-min(len(hist), 20):]
+        k = max(1, min(20, len(hist) // 2))  # steps averaged at each end (apart in a short run)
+        first, last = hist[:k], hist[-k:]
         rep = {
             "iters": self.step,
-            "loss_first": float(hist[: min(len(hist), 20), 1].mean()) if len(hist) else math.nan,
+            "loss_first": float(first[:, 1].mean()) if len(hist) else math.nan,
             "loss_final": float(last[:, 1].mean()) if len(hist) else math.nan,
             # the photometric L1 alone (the loss above also holds the fading mask bootstrap and the priors)
-            "photo_first": float(hist[: min(len(hist), 20), 2].mean()) if len(hist) else math.nan,
+            "photo_first": float(first[:, 2].mean()) if len(hist) else math.nan,
             "photo_final": float(last[:, 2].mean()) if len(hist) else math.nan,
-            "psnr_train_first_db": float(hist[: min(len(hist), 20), 3].mean()) if len(hist) else math.nan,
+            "psnr_train_first_db": float(first[:, 3].mean()) if len(hist) else math.nan,
             "psnr_train_final_db": float(last[:, 3].mean()) if len(hist) else math.nan,
             "psnr_box_db": self.eval_psnr(),
             "pose_active_from": self.pose_active_from,
