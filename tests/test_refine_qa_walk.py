@@ -183,3 +183,24 @@ def test_a_recording_without_calibration_says_how_to_give_it_one(tmp_path):
     msg = str(e.value)
     assert "none of its cameras (cam0, cam1) has a calibration" in msg, msg
     assert f"mocapd replay {path} --calib" in msg and "--out-recording" in msg, msg
+
+
+def test_the_refined_mcap_says_how_much_the_poses_changed_and_the_photometric_loss(tmp_path):
+    """Read back on its own (the job folder's report.json left behind), the refined MCAP's
+    mocapd.refine record says what the refinement did, not only how it was set up."""
+    from mocapd.drivers.recording import read_recording
+    from mocapd.fitting.anerf.job import REFINE_METADATA, run_job
+    from mocapd.fitting.toy_body import make_toy_body
+    from tests.test_refine_qa_inputs import make_recording
+
+    body = make_toy_body()
+    path = make_recording(tmp_path / "take.mcap", body)
+    res = run_job(path, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=body, show_progress=False)
+    rep = res["report"]
+    info = read_recording(res["files"]["mcap"], images=False).metadata[REFINE_METADATA]
+    assert float(info["photo_first"]) == pytest.approx(rep["photo_first"])
+    assert float(info["photo_final"]) == pytest.approx(rep["photo_final"])
+    assert float(info["mean_joint_mm"]) == pytest.approx(rep["pose_change"]["mean_joint_mm"])
+    assert float(info["max_joint_mm"]) == pytest.approx(rep["pose_change"]["max_joint_mm"])
+    assert float(info["psnr_box_db"]) == pytest.approx(rep["psnr_box_db"])
+    assert info["pose_active_from"] == str(rep["pose_active_from"])

@@ -610,7 +610,12 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
             "pose_topic": scene.meta.get("pose_topic", "/pose"), "refined_unix_ns": time.time_ns(),
             "cameras": ",".join(c.name for c in scene.cameras), "frames": scene.n_frames,
             "body": scene.meta.get("body", ""), "max_side": max_side, "device": str(dev),
-            "settings": json.dumps(rep.get("settings", {}), sort_keys=True, default=str)}
+            "settings": json.dumps(rep.get("settings", {}), sort_keys=True, default=str),
+            # what it did (report.json's, for a copy read without its job folder)
+            "pose_active_from": rep.get("pose_active_from"), "photo_first": rep.get("photo_first"),
+            "photo_final": rep.get("photo_final"), "psnr_box_db": rep.get("psnr_box_db"),
+            **{k: rep.get("pose_change", {}).get(k) for k in ("mean_joint_mm", "max_joint_mm", "mean_rotation_deg",
+                                                             "mean_trans_mm")}}
     files = write_outputs(out, stem, poses, input_path, scene.fps, meta)
     result = {"finished": True, "input": str(input_path), "report": {k: v for k, v in rep.items() if k != "settings"},
               "files": files, "frames": scene.n_frames, "cameras": [c.name for c in scene.cameras],
