@@ -204,3 +204,27 @@ def test_the_refined_mcap_says_how_much_the_poses_changed_and_the_photometric_lo
     assert float(info["max_joint_mm"]) == pytest.approx(rep["pose_change"]["max_joint_mm"])
     assert float(info["psnr_box_db"]) == pytest.approx(rep["psnr_box_db"])
     assert info["pose_active_from"] == str(rep["pose_active_from"])
+
+
+@pytest.mark.parametrize("overrides, named", [({"iters": "abc"}, "iters"), ({"bogus": 3}, "bogus"),
+                                              (["x"], "overrides"), ({"pose_start": -1.5}, "pose_start")])
+def test_a_job_file_with_bad_settings_fails_naming_them_before_any_work(tmp_path, scene_file, overrides, named,
+                                                                        caplog, monkeypatch):
+    """A hand-edited job file whose overrides are not settings: the job fails naming the
+    setting (no traceback), before its scene is read; an unknown one is not silently ignored."""
+    import logging
+
+    from mocapd.daemon.refine_queue import RefineQueue, RefineWorker
+    from mocapd.fitting.anerf import scene as scene_mod
+
+    cfg = refine_cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    (q.dir / "pending" / "edited.json").write_text(json.dumps(
+        {"id": "edited", "input": str(scene_file), "created": 1.0, "options": {"overrides": overrides}}))
+    monkeypatch.setattr(scene_mod.RefineScene, "load", lambda *a, **k: pytest.fail("the scene was read"))
+    with caplog.at_level(logging.ERROR):
+        RefineWorker(cfg, q).run(once=True)
+    (failed,) = q.jobs("failed")
+    assert named in failed.error and "TypeError" not in failed.error, failed.error
+    assert not any(r.exc_info for r in caplog.records), "a traceback was logged"
+

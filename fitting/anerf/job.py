@@ -88,7 +88,7 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     if not poses:
         what = f"none of its {n_all} poses on {pose_topic} is tracked and finite" if n_all else \
             f"no poses on {pose_topic} to refine"
-        if not n_all and index.cameras:  # frames only, as `mocapd record` writes a take
+        if not n_all and index.cameras and not cut:  # frames only, as `mocapd record` writes a take
             p = Path(path)
             fitted = p.with_name(output_stem(p) + ".fitted.mcap")
             what += (f" (it holds camera frames only, as `mocapd record` writes them: `mocapd replay {p} "
@@ -585,6 +585,11 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
 
     from mocapd.fitting.anerf.trainer import ANeRFTrainer, settings_from_config
 
+    if overrides is not None and not isinstance(overrides, dict):  # (a job file's, edited by hand)
+        from mocapd.daemon.errors import ConfigError
+
+        raise ConfigError(f"refine settings: the job's overrides are a {type(overrides).__name__}, not a table "
+                          "of settings")
     settings, max_side = settings_from_config(cfg, **(overrides or {}))
     kind = input_kind(input_path)
     if kind == "scene" or (kind is None and input_path.suffix == ".npz"):

@@ -126,12 +126,31 @@ def settings_from_config(cfg, preset: str | None = None, **overrides) -> tuple[T
         p["iters"] = cfg.iters
     if getattr(cfg, "max_side", None):
         max_side = cfg.max_side
+    from pydantic import TypeAdapter, ValidationError
+
+    from mocapd.daemon.errors import ConfigError
+
+    # (overrides come from a job file too, which may be edited by hand: each is checked here)
+    if unknown := sorted(set(overrides) - names - {"max_side"}):
+        raise ConfigError(f"refine settings: unknown {', '.join(map(repr, unknown))} (known: max_side, "
+                          f"{', '.join(sorted(names))})")
     for k, v in overrides.items():
         if k == "max_side":
             max_side = v
         elif v is not None:
             p[k] = v
-    return TrainSettings(**{k: v for k, v in p.items() if k in names}), int(max_side)
+    try:
+        settings = TypeAdapter(TrainSettings).validate_python({k: v for k, v in p.items() if k in names})
+        max_side = TypeAdapter(int).validate_python(max_side)
+    except ValidationError as e:
+        bad = "; ".join(f"{'.'.join(map(str, x['loc'])) or 'max_side'} = {x.get('input')!r}: {x['msg']}"
+                        for x in e.errors())
+        raise ConfigError(f"refine settings: {bad}") from None
+    if max_side <= 8 or settings.iters <= 0 or settings.n_rays <= 0 or settings.pose_start < 0:
+        raise ConfigError(f"refine settings: max_side > 8, iters > 0, n_rays > 0, pose_start >= 0 "
+                          f"(max_side {max_side}, iters {settings.iters}, n_rays {settings.n_rays}, "
+                          f"pose_start {settings.pose_start})")
+    return settings, max_side
 
 
 def pick_device(name: str = "auto", key: str = "refine.device") -> torch.device:
