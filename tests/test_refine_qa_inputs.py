@@ -79,7 +79,9 @@ def test_truncated_recording_says_it_is_truncated(tmp_path, toy_body):
     rec = make_recording(tmp_path / "take.mcap", toy_body)
     cut = tmp_path / "cut.mcap"
     b = rec.read_bytes()
-    cut.write_bytes(b[: len(b) // 2])
+    # cut inside the first chunk: no pose is left (half the file had left one or none,
+    # depending on how the chunks fell: test_a_truncated_recording_is_refined_on_what_is_left)
+    cut.write_bytes(b[:200])
     with pytest.raises(RecordingError) as e:
         run_job(cut, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=toy_body, show_progress=False)
     msg = str(e.value)

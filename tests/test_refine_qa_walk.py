@@ -228,3 +228,32 @@ def test_a_job_file_with_bad_settings_fails_naming_them_before_any_work(tmp_path
     assert named in failed.error and "TypeError" not in failed.error, failed.error
     assert not any(r.exc_info for r in caplog.records), "a traceback was logged"
 
+
+def test_a_truncated_recording_is_refined_on_what_is_left_and_says_so(tmp_path, caplog):
+    """A take a crash cut short: the poses before the cut are refined, and the job says at
+    once, in its result and in the refined copy's record that the recording is truncated (it
+    said so only when nothing was left, else in a warning at the very end)."""
+    import logging
+
+    from mocapd.drivers.recording import read_recording
+    from mocapd.fitting.anerf.job import REFINE_METADATA, run_job
+    from mocapd.fitting.toy_body import make_toy_body
+    from tests.test_refine_qa_inputs import make_recording
+
+    body = make_toy_body()
+    rec = make_recording(tmp_path / "take.mcap", body, n_frames=4)
+    b = rec.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(b[:-40])  # the summary and the footer lost: every message is there
+    assert not read_recording(cut, images=False).complete
+    with caplog.at_level(logging.WARNING):
+        res = run_job(cut, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=body, show_progress=False)
+    assert res["finished"] and res["truncated"], res
+    assert any("truncated" in r.getMessage() and f"refining the {res['frames']} pose" in r.getMessage()
+               for r in caplog.records), [r.getMessage() for r in caplog.records]
+    info = read_recording(res["files"]["mcap"], images=False).metadata[REFINE_METADATA]
+    assert info["truncated"] == res["truncated"]
+    done = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert done["truncated"] == res["truncated"]
+    whole = run_job(rec, tmp_path / "out2", refine_cfg(tmp_path), overrides=TINY, body=body, show_progress=False)
+    assert "truncated" not in whole

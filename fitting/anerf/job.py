@@ -95,6 +95,9 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
                      f"--out-poses {p.with_name(output_stem(p) + '.poses.npz')} --out-recording {fitted}` "
                      f"fits poses to them; refine {fitted})")
         raise RecordingError(f"{path}: {what}{cut}")
+    if not rec.complete:  # a take a crash cut short: refined on what is left, said now (and in the result)
+        log.warning("%s: the recording is truncated (%s; %d bytes lost): refining the %d pose(s) before the cut",
+                    path, rec.report.error, rec.lost_bytes, len(poses))
     if stride > 1:
         poses = poses[::stride]
     if max_frames and len(poses) > max_frames:
@@ -200,7 +203,8 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
         rest_joints=np.stack([body.rest_joints(b) for b in betas]), timestamps_ns=ts,
         parents=np.asarray(body.parents, np.int64), fps=_fps(ts),
         meta={"source": str(path), "pose_topic": pose_topic, "frame": frame_kind, "cameras": [c.name for c in cams],
-              "seqs": [int(p.seq) for p in poses], "body": getattr(body, "name", "")},
+              "seqs": [int(p.seq) for p in poses], "body": getattr(body, "name", ""),
+              **({} if rec.complete else {"truncated": f"{rec.report.error}; {rec.lost_bytes} bytes lost"})},
     )
 
 
@@ -621,10 +625,12 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
             "photo_final": rep.get("photo_final"), "psnr_box_db": rep.get("psnr_box_db"),
             **{k: rep.get("pose_change", {}).get(k) for k in ("mean_joint_mm", "max_joint_mm", "mean_rotation_deg",
                                                              "mean_trans_mm")}}
+    if scene.meta.get("truncated"):  # what the job was refined on: the poses before the cut
+        meta["truncated"] = scene.meta["truncated"]
     files = write_outputs(out, stem, poses, input_path, scene.fps, meta)
     result = {"finished": True, "input": str(input_path), "report": {k: v for k, v in rep.items() if k != "settings"},
               "files": files, "frames": scene.n_frames, "cameras": [c.name for c in scene.cameras],
-              "device": str(dev)}
+              "device": str(dev), **({"truncated": meta["truncated"]} if "truncated" in meta else {})}
     tmp = out / "result.json.tmp"
     tmp.write_text(json.dumps(result, indent=2))
     os.replace(tmp, out / "result.json")
