@@ -46,6 +46,12 @@ STATUS_FILE = "status.json"
 MAX_ATTEMPTS = 5
 # a job file that does not parse is set aside only once it is this old (a writer may be finishing it)
 DAMAGED_GRACE_S = 10.0
+# a worker that cannot write its queue (a full disk) tries again this often
+QUEUE_RETRY_S = 30.0
+
+
+class _StorageFull(Exception):
+    """A job stopped by a full disk (its files or the queue's): not the job's fault, it stays queued."""
 
 
 class JobFileError(MocapError):
@@ -54,8 +60,12 @@ class JobFileError(MocapError):
 
 def _atomic_json(path: Path, data: dict) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(data, indent=2, default=str))
+        os.replace(tmp, path)
+    except OSError:
+        tmp.unlink(missing_ok=True)  # (a full disk: the partial file would hold what room is left)
+        raise
 
 
 def _check_input(p: Path) -> None:
@@ -234,11 +244,21 @@ class RefineQueue:
 
     # ------------------------------------------------------------ status
     def write_status(self, **fields: Any) -> None:
+        """The worker's status for `refine status`; one that cannot be written (a full disk)
+        is warned of (once until it can again) and costs nothing else: the status is a view."""
         st = self.read_status()
         st.update(fields)
         st["updated"] = time.time()
         st["counts"] = {s: len(list((self.dir / s).glob("*.json"))) for s in STATES}
-        _atomic_json(self.dir / STATUS_FILE, st)
+        try:
+            _atomic_json(self.dir / STATUS_FILE, st)
+        except OSError as e:
+            if not getattr(self, "_status_failing", False):
+                log.warning("refine queue %s: cannot write its status (%s); `refine status` shows an old one",
+                            self.dir, e.strerror or e)
+            self._status_failing = True
+            return
+        self._status_failing = False
 
     def read_status(self) -> dict:
         """The worker's last status ({} when there is none or the file is damaged)."""
@@ -502,6 +522,10 @@ class RefineWorker:
             self._count_attempt(job, -1)
             raise
         except Exception as e:  # a failed job must not take the worker down
+            if getattr(e, "storage_fault", False):  # a full disk fails every job alike: not this one's fault
+                self._count_attempt(job, -1)
+                self.queue.write_status(state="idle", job=None)
+                raise _StorageFull(f"refine job {job.id}: {e}") from e
             if getattr(e, "folder_busy", False):  # someone else runs it right now: not its fault
                 self._count_attempt(job, -1)
                 log.warning("refine job %s: %s; left queued", job.id, e)
@@ -552,23 +576,40 @@ class RefineWorker:
                 self.metrics_url = server.url
                 log.info("refine metrics on %s", server.url)
             self.queue.write_status(state="idle", pid=os.getpid(), job=None, host=socket.gethostname())
-            self.queue.remove_stale_temporaries()
-            self.queue.set_aside_damaged()
-            for job in self.queue.jobs("running"):  # a previous worker died mid-job: resume it
-                if self.stop.is_set():
-                    break
-                log.info("resuming interrupted job %s", job.id)
-                self.run_one(job)
-                n += 1
+            resumed = False
             while not self.stop.is_set():
-                self.queue.set_aside_damaged()
-                job = self.queue.claim()
-                if job is None:
+                try:
+                    if not resumed:
+                        self.queue.remove_stale_temporaries()
+                        self.queue.set_aside_damaged()
+                        for job in self.queue.jobs("running"):  # a previous worker died mid-job: resume it
+                            if self.stop.is_set():
+                                break
+                            log.info("resuming interrupted job %s", job.id)
+                            self.run_one(job)
+                            n += 1
+                        resumed = True
+                        continue
+                    self.queue.set_aside_damaged()
+                    job = self.queue.claim()
+                    if job is None:
+                        if once:
+                            break
+                        self.stop.wait(poll_s)
+                        continue
+                    self.run_one(job)
+                    n += 1
+                except (OSError, _StorageFull) as e:  # a full disk (the queue's files, a job's): jobs stay put
+                    from mocapd.fitting.anerf import free_space
+
+                    why = str(e) if isinstance(e, _StorageFull) else (
+                        f"refine queue {self.queue.dir}: cannot write ({e.strerror or e}; "
+                        f"{free_space(self.queue.dir)})")
+                    why += "; its jobs stay queued"
                     if once:
-                        break
-                    self.stop.wait(poll_s)
-                    continue
-                self.run_one(job)
-                n += 1
+                        raise MocapError(f"{why}: make room and start the worker again") from e
+                    log.error("%s; trying again in %.0f s", why, max(poll_s, QUEUE_RETRY_S))
+                    self.stop.wait(max(poll_s, QUEUE_RETRY_S))
+                    resumed = False  # (the job it was at is in running/ again: resumed first)
             self.queue.write_status(state="stopped", job=None)
         return n

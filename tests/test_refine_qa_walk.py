@@ -257,3 +257,54 @@ def test_a_truncated_recording_is_refined_on_what_is_left_and_says_so(tmp_path, 
     assert done["truncated"] == res["truncated"]
     whole = run_job(rec, tmp_path / "out2", refine_cfg(tmp_path), overrides=TINY, body=body, show_progress=False)
     assert "truncated" not in whole
+
+
+def _worker(tmp_path, *extra, limit=150, timeout=120, term_after=None):
+    """`mocapd refine worker` whose files cannot grow past ``limit`` bytes (the queue's disk is full)."""
+    import time
+
+    cmd = [sys.executable, "-m", "mocapd.daemon.cli", "refine", "worker", "-c", str(tmp_path / "c.toml"), *extra]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=_small_files(limit))
+    if term_after is not None:
+        time.sleep(term_after)
+        p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=timeout)
+    return p.returncode, out, err
+
+
+def test_a_worker_whose_queue_disk_is_full_says_so_and_loses_no_job(tmp_path, scene_file):
+    from mocapd.daemon.refine_queue import RefineQueue
+
+    (tmp_path / "c.toml").write_text(f'[refine]\nqueue_dir = "{tmp_path / "q"}"\nnice = 0\ndevice = "cpu"\n')
+    q = RefineQueue(tmp_path / "q")
+    job = q.submit(scene_file, {"overrides": TINY})
+    rc, _, err = _worker(tmp_path, "--once")
+    assert rc == 2 and "Traceback" not in err, err
+    assert str(tmp_path / "q") in err and "File too large" in err and "stay queued" in err, err
+    assert [j.id for j in q.jobs() if j.state in ("pending", "running")] == [job.id]  # resumed next start
+    assert not [p for p in (tmp_path / "q").rglob("*") if p.name.endswith(".tmp")]  # no partial files left
+    # the worker that runs on (no --once) waits and tries again, and stops cleanly when asked
+    rc, _, err = _worker(tmp_path, term_after=8)
+    assert rc == 0 and "Traceback" not in err and "trying again" in err, err
+    assert [j.id for j in q.jobs() if j.state in ("pending", "running")] == [job.id]
+
+
+def test_a_job_that_finds_the_disk_full_stays_queued_and_finishes_once_there_is_room(tmp_path, scene_file):
+    """Its checkpoint does not fit: not the job's fault (a full disk fails every job alike),
+    so it is not failed, and not counted as a worker death; the worker stops (--once) saying
+    why, and the next one finishes the job."""
+    from mocapd.daemon.refine_queue import RefineQueue
+
+    (tmp_path / "c.toml").write_text(f'[refine]\nqueue_dir = "{tmp_path / "q"}"\nnice = 0\ndevice = "cpu"\n')
+    q = RefineQueue(tmp_path / "q")
+    job = q.submit(scene_file, {"overrides": TINY})
+    rc, _, err = _worker(tmp_path, "--once", limit=64_000)
+    assert rc == 2 and "Traceback" not in err, err
+    assert "checkpoint" in err and "stay queued" in err, err
+    (left,) = q.jobs()
+    assert left.id == job.id and left.state == "running" and not q.jobs("failed")
+    assert json.loads(left.path.read_text()).get("attempts", 0) == 0
+    rc, _, err = _worker(tmp_path, "--once", limit=resource.RLIM_INFINITY)
+    assert rc == 0, err
+    assert [j.id for j in q.jobs("done")] == [job.id]

@@ -386,9 +386,11 @@ def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None,
         # a full disk: the writers' own advice (a live take's journal, "mocapd recover") is
         # not this job's; its poses are in the checkpoint, and the job run again writes them
         again = f"mocapd refine {recording} --out {out_dir}" if recording is not None else "the job"
-        raise RecordingError(f"{out_dir}: cannot write the refined poses ({cause.strerror}); "
+        err = RecordingError(f"{out_dir}: cannot write the refined poses ({cause.strerror}); "
                              f"{free_space(out_dir)} there; the checkpoint is kept: make room, then {again} "
-                             "(with the job's settings) writes them without training again") from e
+                             "(with the job's settings) writes them without training again")
+        err.storage_fault = True  # (not the job's fault: a worker leaves it queued)
+        raise err from e
     return files
 
 

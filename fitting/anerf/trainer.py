@@ -405,8 +405,10 @@ class ANeRFTrainer:
         from mocapd.daemon.errors import RecordingError
         from mocapd.fitting.anerf import free_space
 
-        raise RecordingError(f"{self.ckpt_path}: cannot write the checkpoint ({why}); "
+        err = RecordingError(f"{self.ckpt_path}: cannot write the checkpoint ({why}); "
                              f"{free_space(self.out)} in {self.out}")
+        err.storage_fault = True  # (not the job's fault: a worker leaves it queued)
+        raise err
 
     @functools.cached_property
     def _scene_key(self) -> dict:
