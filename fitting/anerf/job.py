@@ -21,6 +21,8 @@ metadata record's time, device and source path, the npz's zip timestamps).
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
 import logging
 import os
@@ -33,6 +35,7 @@ import cv2
 import numpy as np
 
 from mocapd.daemon.errors import RecordingError
+from mocapd.fitting.anerf import free_space
 from mocapd.fitting.anerf.scene import (
     RefineScene,
     estimate_background,
@@ -85,7 +88,16 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
     if not poses:
         what = f"none of its {n_all} poses on {pose_topic} is tracked and finite" if n_all else \
             f"no poses on {pose_topic} to refine"
+        if not n_all and index.cameras and not cut:  # frames only, as `mocapd record` writes a take
+            p = Path(path)
+            fitted = p.with_name(output_stem(p) + ".fitted.mcap")
+            what += (f" (it holds camera frames only, as `mocapd record` writes them: `mocapd replay {p} "
+                     f"--out-poses {p.with_name(output_stem(p) + '.poses.npz')} --out-recording {fitted}` "
+                     f"fits poses to them; refine {fitted})")
         raise RecordingError(f"{path}: {what}{cut}")
+    if not rec.complete:  # a take a crash cut short: refined on what is left, said now (and in the result)
+        log.warning("%s: the recording is truncated (%s; %d bytes lost): refining the %d pose(s) before the cut",
+                    path, rec.report.error, rec.lost_bytes, len(poses))
     if stride > 1:
         poses = poses[::stride]
     if max_frames and len(poses) > max_frames:
@@ -127,7 +139,12 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
         per_cam.append(n)
     if not cams:
         if not any(rec.calibration.get(n) is not None for n in names):
-            raise RecordingError(f"{path}: none of its cameras ({', '.join(names)}) has a calibration{cut}")
+            p = Path(path)
+            fitted = p.with_name(output_stem(p) + ".fitted.mcap")
+            raise RecordingError(f"{path}: none of its cameras ({', '.join(names)}) has a calibration{cut} "
+                                 f"(`mocapd replay {p} --calib CALIBRATION --out-poses "
+                                 f"{p.with_name(output_stem(p) + '.poses.npz')} --out-recording {fitted}` "
+                                 f"fits it again with one and records it; refine {fitted})")
         raise RecordingError(f"{path}: poses are in {frame_kind}, which no camera matches")
     C = len(cams)
     W, H = cams[0].size_wh
@@ -186,7 +203,8 @@ def scene_from_recording(path: str | Path, cfg, max_side: int, body=None, pose_t
         rest_joints=np.stack([body.rest_joints(b) for b in betas]), timestamps_ns=ts,
         parents=np.asarray(body.parents, np.int64), fps=_fps(ts),
         meta={"source": str(path), "pose_topic": pose_topic, "frame": frame_kind, "cameras": [c.name for c in cams],
-              "seqs": [int(p.seq) for p in poses], "body": getattr(body, "name", "")},
+              "seqs": [int(p.seq) for p in poses], "body": getattr(body, "name", ""),
+              **({} if rec.complete else {"truncated": f"{rec.report.error}; {rec.lost_bytes} bytes lost"})},
     )
 
 
@@ -326,31 +344,53 @@ def write_outputs(out_dir: Path, stem: str, poses: list, recording: Path | None,
     work = out_dir / f".{stem}.refined.npz.work"
     shutil.rmtree(work, ignore_errors=True)
     journal_of(npz).unlink(missing_ok=True)  # an earlier version's journal beside it (the folder is locked)
-    work.mkdir()
-    aw = AmassWriter(work / npz.name, fps=fps)
     bvh_tmp = out_dir / f"{stem}.refined.bvh.tmp"
     bvh_tmp.unlink(missing_ok=True)  # one a kill left
-    bw = BvhWriter(bvh_tmp, fps=fps)
-    for p in poses:
-        aw.write(p)
-        bw.write(p)
-    aw.close()
-    bw.close()
-    if aw.path.exists():
-        os.replace(aw.path, npz)
-        files["amass"] = str(npz)
-    else:  # no finite pose: no take (and no stale one of an earlier run named as this one's)
-        npz.unlink(missing_ok=True)
-    shutil.rmtree(work, ignore_errors=True)
-    if bvh_tmp.exists():
-        os.replace(bvh_tmp, out_dir / f"{stem}.refined.bvh")
-        files["bvh"] = str(out_dir / f"{stem}.refined.bvh")
-    else:
-        (out_dir / f"{stem}.refined.bvh").unlink(missing_ok=True)
-    if recording is not None and input_kind(recording) == "mcap":  # by content: any name
-        dst = out_dir / f"{stem}.refined.mcap"
-        copy_with_refined(recording, dst, poses, meta or {})
-        files["mcap"] = str(dst)
+    aw = bw = None
+    try:
+        work.mkdir()
+        aw = AmassWriter(work / npz.name, fps=fps)
+        bw = BvhWriter(bvh_tmp, fps=fps)
+        for p in poses:
+            aw.write(p)
+            bw.write(p)
+        aw.close()
+        bw.close()
+        if aw.path.exists():
+            os.replace(aw.path, npz)
+            files["amass"] = str(npz)
+        else:  # no finite pose: no take (and no stale one of an earlier run named as this one's)
+            npz.unlink(missing_ok=True)
+        shutil.rmtree(work, ignore_errors=True)
+        if bvh_tmp.exists():
+            os.replace(bvh_tmp, out_dir / f"{stem}.refined.bvh")
+            files["bvh"] = str(out_dir / f"{stem}.refined.bvh")
+        else:
+            (out_dir / f"{stem}.refined.bvh").unlink(missing_ok=True)
+        if recording is not None and input_kind(recording) == "mcap":  # by content: any name
+            dst = out_dir / f"{stem}.refined.mcap"
+            copy_with_refined(recording, dst, poses, meta or {})
+            files["mcap"] = str(dst)
+    except (OSError, RecordingError) as e:
+        for w in (aw, bw):  # (their files are scratch: removed below)
+            with contextlib.suppress(Exception):
+                if w is not None:
+                    w.close()
+        shutil.rmtree(work, ignore_errors=True)
+        bvh_tmp.unlink(missing_ok=True)
+        cause = e
+        while not isinstance(cause, OSError) and cause.__cause__ is not None:  # the writer's OSError
+            cause = cause.__cause__
+        if not isinstance(cause, OSError) or cause.errno not in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG):
+            raise
+        # a full disk: the writers' own advice (a live take's journal, "mocapd recover") is
+        # not this job's; its poses are in the checkpoint, and the job run again writes them
+        again = f"mocapd refine {recording} --out {out_dir}" if recording is not None else "the job"
+        err = RecordingError(f"{out_dir}: cannot write the refined poses ({cause.strerror}); "
+                             f"{free_space(out_dir)} there; the checkpoint is kept: make room, then {again} "
+                             "(with the job's settings) writes them without training again")
+        err.storage_fault = True  # (not the job's fault: a worker leaves it queued)
+        raise err from e
     return files
 
 
@@ -551,6 +591,11 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
 
     from mocapd.fitting.anerf.trainer import ANeRFTrainer, settings_from_config
 
+    if overrides is not None and not isinstance(overrides, dict):  # (a job file's, edited by hand)
+        from mocapd.daemon.errors import ConfigError
+
+        raise ConfigError(f"refine settings: the job's overrides are a {type(overrides).__name__}, not a table "
+                          "of settings")
     settings, max_side = settings_from_config(cfg, **(overrides or {}))
     kind = input_kind(input_path)
     if kind == "scene" or (kind is None and input_path.suffix == ".npz"):
@@ -576,11 +621,18 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
             "pose_topic": scene.meta.get("pose_topic", "/pose"), "refined_unix_ns": time.time_ns(),
             "cameras": ",".join(c.name for c in scene.cameras), "frames": scene.n_frames,
             "body": scene.meta.get("body", ""), "max_side": max_side, "device": str(dev),
-            "settings": json.dumps(rep.get("settings", {}), sort_keys=True, default=str)}
+            "settings": json.dumps(rep.get("settings", {}), sort_keys=True, default=str),
+            # what it did (report.json's, for a copy read without its job folder)
+            "pose_active_from": rep.get("pose_active_from"), "photo_first": rep.get("photo_first"),
+            "photo_final": rep.get("photo_final"), "psnr_box_db": rep.get("psnr_box_db"),
+            **{k: rep.get("pose_change", {}).get(k) for k in ("mean_joint_mm", "max_joint_mm", "mean_rotation_deg",
+                                                             "mean_trans_mm")}}
+    if scene.meta.get("truncated"):  # what the job was refined on: the poses before the cut
+        meta["truncated"] = scene.meta["truncated"]
     files = write_outputs(out, stem, poses, input_path, scene.fps, meta)
     result = {"finished": True, "input": str(input_path), "report": {k: v for k, v in rep.items() if k != "settings"},
               "files": files, "frames": scene.n_frames, "cameras": [c.name for c in scene.cameras],
-              "device": str(dev)}
+              "device": str(dev), **({"truncated": meta["truncated"]} if "truncated" in meta else {})}
     tmp = out / "result.json.tmp"
     tmp.write_text(json.dumps(result, indent=2))
     os.replace(tmp, out / "result.json")

@@ -126,12 +126,31 @@ def settings_from_config(cfg, preset: str | None = None, **overrides) -> tuple[T
         p["iters"] = cfg.iters
     if getattr(cfg, "max_side", None):
         max_side = cfg.max_side
+    from pydantic import TypeAdapter, ValidationError
+
+    from mocapd.daemon.errors import ConfigError
+
+    # (overrides come from a job file too, which may be edited by hand: each is checked here)
+    if unknown := sorted(set(overrides) - names - {"max_side"}):
+        raise ConfigError(f"refine settings: unknown {', '.join(map(repr, unknown))} (known: max_side, "
+                          f"{', '.join(sorted(names))})")
     for k, v in overrides.items():
         if k == "max_side":
             max_side = v
         elif v is not None:
             p[k] = v
-    return TrainSettings(**{k: v for k, v in p.items() if k in names}), int(max_side)
+    try:
+        settings = TypeAdapter(TrainSettings).validate_python({k: v for k, v in p.items() if k in names})
+        max_side = TypeAdapter(int).validate_python(max_side)
+    except ValidationError as e:
+        bad = "; ".join(f"{'.'.join(map(str, x['loc'])) or 'max_side'} = {x.get('input')!r}: {x['msg']}"
+                        for x in e.errors())
+        raise ConfigError(f"refine settings: {bad}") from None
+    if max_side <= 8 or settings.iters <= 0 or settings.n_rays <= 0 or settings.pose_start < 0:
+        raise ConfigError(f"refine settings: max_side > 8, iters > 0, n_rays > 0, pose_start >= 0 "
+                          f"(max_side {max_side}, iters {settings.iters}, n_rays {settings.n_rays}, "
+                          f"pose_start {settings.pose_start})")
+    return settings, max_side
 
 
 def pick_device(name: str = "auto", key: str = "refine.device") -> torch.device:
@@ -369,11 +388,27 @@ class ANeRFTrainer:
         }
 
     def save_checkpoint(self) -> None:
+        """Atomic (a temporary file, then rename). A write that fails (a full disk: torch's
+        zip writer says so as a RuntimeError, not an OSError) removes the temporary file,
+        keeps the previous checkpoint, and is a RecordingError naming the file and the room left."""
         tmp = self.ckpt_path.with_suffix(".tmp")
-        torch.save(self.state_dict(), tmp)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, self.ckpt_path)
+        try:
+            torch.save(self.state_dict(), tmp)
+            with open(tmp, "rb") as fh:
+                os.fsync(fh.fileno())
+            os.replace(tmp, self.ckpt_path)
+            return
+        except (OSError, RuntimeError) as e:
+            why = e.strerror if isinstance(e, OSError) and e.strerror else "the write stopped short: is the disk full?"
+        # (out of the except block: its traceback held torch's writer and the file open)
+        tmp.unlink(missing_ok=True)  # a partial file holds the room a retry needs
+        from mocapd.daemon.errors import RecordingError
+        from mocapd.fitting.anerf import free_space
+
+        err = RecordingError(f"{self.ckpt_path}: cannot write the checkpoint ({why}); "
+                             f"{free_space(self.out)} in {self.out}")
+        err.storage_fault = True  # (not the job's fault: a worker leaves it queued)
+        raise err
 
     @functools.cached_property
     def _scene_key(self) -> dict:
@@ -579,11 +614,16 @@ class ANeRFTrainer:
         R0 = rotvec_to_rotmat_np(self.scene.pose_aa)
         cosang = np.clip((np.einsum("fjab,fjab->fj", R1, R0) - 1) / 2, -1, 1)
         hist = np.asarray(self.history)
-        last = hist[-min(len(hist), 20):]
+        k = max(1, min(20, len(hist) // 2))  # steps averaged at each end (apart in a short run)
+        first, last = hist[:k], hist[-k:]
         rep = {
             "iters": self.step,
-            "loss_first": float(hist[: min(len(hist), 20), 1].mean()) if len(hist) else math.nan,
+            "loss_first": float(first[:, 1].mean()) if len(hist) else math.nan,
             "loss_final": float(last[:, 1].mean()) if len(hist) else math.nan,
+            # the photometric L1 alone (the loss above also holds the fading mask bootstrap and the priors)
+            "photo_first": float(first[:, 2].mean()) if len(hist) else math.nan,
+            "photo_final": float(last[:, 2].mean()) if len(hist) else math.nan,
+            "psnr_train_first_db": float(first[:, 3].mean()) if len(hist) else math.nan,
             "psnr_train_final_db": float(last[:, 3].mean()) if len(hist) else math.nan,
             "psnr_box_db": self.eval_psnr(),
             "pose_active_from": self.pose_active_from,
