@@ -10,6 +10,10 @@ Runs perception (and lifting) on a video file or an image folder and writes
 * ``camera`` (name), ``K`` (3, 3), ``dist`` and ``size_wh`` of the camera model used,
   ``keypoint_names`` (the Halpe-26 order): ``mocapd fit`` takes the file as it is.
 
+One row per frame of the input: a frame (or image) that does not decode is a row of its own,
+missing, at its share of the time between its neighbours; a video whose decoding stops before
+the end it announces is said so (a warning and the summary line).
+
 Without ``--camera-calib`` the intrinsics come from ``--hfov`` (degrees).
 """
 
@@ -76,8 +80,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _frames(path: Path, fps: float):
-    """Yield (index, timestamp_ns, image_bgr) from a video or an image folder (images at ``fps``)."""
+def _frames(path: Path, fps: float, report: dict | None = None):
+    """Yield (index, timestamp_ns, image_bgr) from a video or an image folder (images at ``fps``).
+    A frame that does not decode is left out (its index skipped); at a video's end ``report``
+    gets ``"stopped"``: the frame where decoding stopped short of the count the file announces
+    (else None)."""
     import cv2
 
     from mocapd.drivers.cameras.cv2_capture import VideoReader, list_images
@@ -90,7 +97,23 @@ def _frames(path: Path, fps: float):
                 continue
             yield i, int(round(i * 1e9 / fps)), img
         return
-    yield from VideoReader(path, default_fps=fps)
+    with VideoReader(path, default_fps=fps) as r:
+        while (row := r.read()) is not None:
+            yield row
+        if report is not None:  # (one frame short is tolerated: the count may be an estimate)
+            n = r.frame_count
+            report["stopped"] = (r.index, n) if n is not None and r.index < n - 1 else None
+
+
+def _ranges(idx: list[int]) -> str:
+    """``[11, 12, 20]`` -> ``"11-12, 20"``."""
+    out, start = [], None
+    for k, i in enumerate(idx):
+        start = i if start is None else start
+        if k + 1 == len(idx) or idx[k + 1] != i + 1:
+            out.append(str(i) if i == start else f"{start}-{i}")
+            start = None
+    return ", ".join(out)
 
 
 def video_fps(path: Path, default: float) -> float:
@@ -273,9 +296,29 @@ def main(args) -> int:
         k: [] for k in ("kp2d", "conf", "kp3d", "timestamps_ns", "found", "presence", "rel_depth")
     }
     fps = video_fps(src, args.fps)
-    for i, ts, img in _frames(src, args.fps):
+
+    def missing_row(t_ns: int) -> None:
+        rows["timestamps_ns"].append(t_ns)
+        rows["kp2d"].append(np.full((N_KP, 2), np.nan))
+        rows["conf"].append(np.zeros(N_KP))
+        rows["kp3d"].append(np.full((N_KP, 3), np.nan))
+        rows["found"].append(False)
+        rows["presence"].append(0.0)
+        rows["rel_depth"].append(np.full(N_KP, np.nan))
+
+    report: dict = {}
+    undecoded: list[int] = []  # the frames that did not decode: rows of their own, missing
+    last = (0, 0)  # (index, time) of the frame before the next: frame 0 is at time 0
+    for i, ts, img in _frames(src, args.fps, report):
         if args.max_frames and i >= args.max_frames:
             break
+        # one row per frame of the input: a frame that did not decode between two that did
+        # is one, missing, at its share of the time between them (it was left out, and the
+        # rows after it no longer the input's frames)
+        for j in range(len(rows["timestamps_ns"]), i):
+            undecoded.append(j)
+            missing_row(int(round(last[1] + (ts - last[1]) * (j - last[0]) / (i - last[0]))))
+        last = (i, ts)
         h, w = img.shape[:2]
         if cam is None:
             cam = _camera_model(args, name, (w, h))
@@ -288,15 +331,10 @@ def main(args) -> int:
                 writer.release()
             return 2
         kp = det.process(Frame(name, img, ts, i, camera_model=cam))
-        rows["timestamps_ns"].append(ts)
         if kp is None:
-            rows["kp2d"].append(np.full((N_KP, 2), np.nan))
-            rows["conf"].append(np.zeros(N_KP))
-            rows["kp3d"].append(np.full((N_KP, 3), np.nan))
-            rows["found"].append(False)
-            rows["presence"].append(0.0)
-            rows["rel_depth"].append(np.full(N_KP, np.nan))
+            missing_row(ts)
         else:
+            rows["timestamps_ns"].append(ts)
             k3 = lift(kp, cam, scale_m=args.stature, depth_unit=det.depth_unit)
             # a keypoint the lifting could not place is missing (conf 0), as `mocapd fit` reads
             # it; a missing keypoint is NaN everywhere (the model's head top and small toes,
@@ -359,7 +397,15 @@ def main(args) -> int:
 
         raise MocapError(f"--out {out}: cannot write it ({e.strerror or e})") from e
     found = int(np.sum(rows["found"]))
+    which = f"frame{'s' if len(undecoded) > 1 else ''} {_ranges(undecoded)}"
+    bad = f", {len(undecoded)} did not decode ({which}: missing)" if undecoded else ""
+    stopped = report.get("stopped")
+    if stopped is not None and not (args.max_frames and T >= args.max_frames):
+        log.warning("%s: decoding stopped after %d of the %d frames the file announces (it is cut off or "
+                    "corrupt from frame %d on): the keypoints end there", src, *stopped, stopped[0])
+        bad += f", decoding stopped at frame {stopped[0]} of {stopped[1]}"
     print(
-        f"{src}: {T} frames, person in {found} ({100.0 * found / T:.1f} %), detector runs {det.detections}; wrote {out}"
+        f"{src}: {T} frames, person in {found} ({100.0 * found / T:.1f} %){bad}, detector runs {det.detections}; "
+        f"wrote {out}"
     )
     return 0

@@ -544,3 +544,21 @@ def cut_mp4(path):
     write_video(path, (np.full((48, 64, 3), 8 * i, np.uint8) for i in range(30)), 30.0, "mp4v")
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     return path
+
+
+def video_with_damaged_frames(path, n: int, bad: tuple[int, ...], fps: float = 30.0):
+    """An MJPG AVI of ``n`` flat frames (frame i of grey level 6 i) whose frames ``bad`` are
+    zeroed in the file (their JPEG data gone: they do not decode, the frames after them do),
+    as a damaged stretch of a phone's video; skips the test when OpenCV cannot write MJPG. -> path"""
+    write_video(path, (np.full((48, 64, 3), 6 * i, np.uint8) for i in range(n)), fps)
+    data = bytearray(path.read_bytes())
+    at, k = data.index(b"movi") + 4, 0
+    while at + 8 <= len(data) and k < n:
+        tag, size = bytes(data[at:at + 4]), int.from_bytes(data[at + 4:at + 8], "little")
+        if tag == b"00dc":
+            if k in bad:
+                data[at + 8:at + 8 + size] = bytes(size)
+            k += 1
+        at += 8 + size + (size & 1)
+    path.write_bytes(bytes(data))
+    return path

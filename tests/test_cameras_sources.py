@@ -14,7 +14,13 @@ from mocapd.daemon.errors import DeviceIOError
 from mocapd.drivers.cameras import open_camera
 from mocapd.drivers.cameras.raster import rasterize, winding_sign
 from mocapd.drivers.cameras.synthetic import motion
-from tests.camera_fakes import FakeOakWorld, cut_mp4, make_fake_depthai, noisy_video
+from tests.camera_fakes import (
+    FakeOakWorld,
+    cut_mp4,
+    make_fake_depthai,
+    noisy_video,
+    video_with_damaged_frames,
+)
 
 
 # ---------------------------------------------------------------------- OAK
@@ -405,6 +411,31 @@ def test_video_cut_short_plays_what_decodes_and_says_where_it_stopped(tmp_path, 
     n, note = got["cut"]
     assert 5 < n < 40 and f"after {n} of 40 frames" in note and "cut.avi" in note
     assert sum("decoding stopped" in r.getMessage() for r in caplog.records) == 1
+
+
+@pytest.mark.parametrize("every", [1, 2])
+def test_a_damaged_stretch_of_a_video_is_stepped_over_not_its_end(tmp_path, caplog, every):
+    """Frames 11, 12 and 20 of 30 do not decode (a damaged stretch of a phone's video): the
+    reader steps over them and goes on to the frames after, each at its own index and time
+    (the first failed read was taken for the end: 11 of 30 frames, the rest lost without a
+    word), says which did not decode, and the file camera plays the rest too."""
+    from mocapd.drivers.cameras.cv2_capture import VideoReader
+
+    path = video_with_damaged_frames(tmp_path / "v.avi", 30, (11, 12, 20))
+    with VideoReader(path, every=every) as r:
+        rows = list(r)
+        assert r.undecodable == [i for i in (11, 12, 20) if i % every == 0]
+    good = [i for i in range(0, 30, every) if i not in (11, 12, 20)]
+    assert [i for i, _, _ in rows] == good
+    assert [t for _, t, _ in rows] == [round(i * 1e9 / 30) for i in good]
+    assert all(abs(int(img.mean()) - 6 * i) <= 3 for i, _, img in rows)
+    assert any("not decode (the file is damaged there)" in r.getMessage() and "v.avi" in r.getMessage() for r in caplog.records)
+    with open_camera(CameraConfig(name="v", kind="video", path=str(path), realtime=False)) as cam:
+        got = []
+        while (f := cam.read(1.0)) is not None:
+            got.append(f.meta["index"])
+        assert cam.at_end and cam.incomplete is None
+    assert got == [i for i in range(30) if i not in (11, 12, 20)]
 
 
 def test_image_folders_read_numbers_by_value(tmp_path):

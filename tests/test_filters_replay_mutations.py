@@ -275,6 +275,54 @@ def test_keypoints_max_frames_stops_after_exactly_that_many_and_images_get_fps_t
     assert z["kp2d"].shape == (3, N_KP, 2) and not z["found"].any()
 
 
+class _SeenDetector(_NobodyDetector):
+    """Finds nobody, and keeps the grey level of each frame it is given."""
+
+    seen: list = []
+
+    def process(self, frame):
+        type(self).seen.append(int(frame.image_bgr.mean()))
+        return None
+
+
+def test_keypoints_of_a_damaged_video_keep_one_row_per_frame_and_mark_the_undecodable_missing(
+        tmp_path, monkeypatch, capsys):
+    """Frames 11, 12 and 20 of a 30-frame video do not decode: the rows are still the video's
+    30 frames at their times, those three missing (found false, NaN), the frames after them
+    perceived, and the summary says so (the first one was taken for the end: 11 rows, exit 0,
+    without a word of the 19 frames lost)."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+    from tests.camera_fakes import video_with_damaged_frames
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _SeenDetector)
+    _SeenDetector.seen = []
+    video = video_with_damaged_frames(tmp_path / "v.avi", 30, (11, 12, 20))
+    out = tmp_path / "k.npz"
+    assert main(["keypoints", str(video), "--out", str(out)]) == 0
+    z = np.load(out)
+    assert np.abs(z["timestamps_ns"] - np.round(np.arange(30) * 1e9 / 30)).max() <= 1  # (interpolated: 1 ns)
+    assert z["kp2d"].shape == (30, N_KP, 2) and np.isnan(z["kp2d"]).all() and not z["found"].any()
+    assert len(_SeenDetector.seen) == 27 and abs(_SeenDetector.seen[-1] - 6 * 29) <= 3
+    assert "3 did not decode (frames 11-12, 20: missing)" in capsys.readouterr().out
+
+
+def test_keypoints_of_a_video_cut_short_say_where_decoding_stopped(tmp_path, monkeypatch, capsys, caplog):
+    """A 40-frame video cut in half: the rows end where decoding stopped, and the warning and
+    the summary say so (it was exit 0 with "19 frames", as if that were the whole video)."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+    from tests.camera_fakes import noisy_video
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _NobodyDetector)
+    whole = noisy_video(tmp_path / "whole.avi", 40).read_bytes()
+    (tmp_path / "cut.avi").write_bytes(whole[: len(whole) // 2])
+    assert main(["keypoints", str(tmp_path / "cut.avi"), "--out", str(tmp_path / "k.npz")]) == 0
+    n = len(np.load(tmp_path / "k.npz")["timestamps_ns"])
+    assert 5 < n < 40 and f"decoding stopped at frame {n} of 40" in capsys.readouterr().out
+    assert any(f"decoding stopped after {n} of the 40 frames" in r.getMessage() for r in caplog.records)
+
+
 # ------------------------------------------------------------------ replay summary
 def _row(seq: int, t_ms: int):
     from mocapd.daemon.pipeline import FrameResult

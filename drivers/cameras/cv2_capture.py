@@ -7,6 +7,7 @@ API directly.
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import re
@@ -20,8 +21,14 @@ import numpy as np
 
 from mocapd.daemon.errors import DeviceIOError, DeviceNotAvailable
 
+log = logging.getLogger("mocapd.cameras")
+
 #: the class used to open devices and files (replaced by tests)
 VideoCapture = cv2.VideoCapture
+
+#: the most frames in a row of a video that may fail to decode (a damaged stretch, up to the
+#: next key frame) before the video counts as ended there
+MAX_UNDECODABLE_RUN = 600
 
 
 class Capture:
@@ -185,8 +192,14 @@ class VideoReader:
     time (right for variable-rate files) while it moves forward, else ``index / fps``.
     ``every`` > 1 decodes only every ``every``-th frame (the others are grabbed).
 
-    Opening raises DeviceNotAvailable (no such file, not decodable); a file whose first
-    frame does not decode raises DeviceIOError; a failed read later is the end."""
+    A frame that does not decode where the container announces more after it (a damaged
+    stretch of the file) is stepped over, its index listed in ``undecodable`` and a warning
+    logged, and the frames after it are read at their own indices and times (the first such
+    frame was taken for the end, the rest of the video lost without a word); a failed read at
+    the announced end, or after :data:`MAX_UNDECODABLE_RUN` in a row, is the end.
+
+    Opening raises DeviceNotAvailable (no such file, not decodable); a file of which no
+    frame decodes raises DeviceIOError."""
 
     def __init__(self, path: str | Path, default_fps: float = 30.0, every: int = 1):
         self.path = Path(path)
@@ -198,25 +211,74 @@ class VideoReader:
         self.every = max(1, int(every))
         self.index = 0  # index of the next frame
         self._last_pts = -1
+        #: the indices of the frames read() was to give that did not decode (stepped over)
+        self.undecodable: list[int] = []
+        self._decoded = 0  # frames that decoded (grabbed or read)
+        self._bad_start = 0  # the first frame of the run of frames that do not decode
+        self._bad: list[int] = []  # that run's frames read() was to give
+        self._bad_run = 0
+        self._ended = False
 
     def read(self) -> tuple[int, int, np.ndarray] | None:
-        if not self._to_every():
-            return None
-        try:
-            img, pos_ms, _ = self.capture.read()
-        except DeviceIOError as e:
-            if self.index == 0:
-                raise DeviceIOError(f"video {self.path}: no decodable frame") from e
-            return None
-        return self._stamp(pos_ms) + (img,)
+        while True:
+            if not self._to_every():
+                return None
+            try:
+                img, pos_ms, _ = self.capture.read()
+            except DeviceIOError as e:
+                if self._step_over(True, e):
+                    continue
+                return None
+            self._decoded_one()
+            return self._stamp(pos_ms) + (img,)
+
+    def _step_over(self, given: bool, err: Exception | None = None) -> bool:
+        """The frame at ``index`` did not decode (its grab or read failed). True: the container
+        announces frames after it (a damaged stretch, not the end), the index moves past it
+        (``given``: a frame read() was to give, listed in ``undecodable`` once a frame after it
+        decodes). False: the end (the index back at the run's first frame, where decoding
+        stopped); raises DeviceIOError where no frame of the file decoded."""
+        n = self.frame_count
+        if self._ended or n is None or self.index + 1 >= n or self._bad_run >= MAX_UNDECODABLE_RUN:
+            if self._bad_run:
+                self.index, self._bad, self._bad_run = self._bad_start, [], 0
+            self._ended = True
+            if not self._decoded:
+                raise DeviceIOError(f"video {self.path}: no decodable frame") from err
+            return False
+        if not self._bad_run:
+            self._bad_start = self.index
+        self._bad_run += 1
+        if given:
+            self._bad.append(self.index)
+        self.index += 1
+        return True
+
+    def _decoded_one(self) -> None:
+        """A frame decoded: a run of frames before it that did not is a damaged stretch."""
+        self._decoded += 1
+        if not self._bad_run:
+            return
+        bad, self._bad, self._bad_run = self._bad, [], 0
+        if bad:
+            self.undecodable += bad
+            which = f"frame {bad[0]} does" if len(bad) == 1 else f"frames {bad[0]}-{bad[-1]} do"
+            log.warning("video %s: %s not decode (the file is damaged there); stepped over, reading on "
+                        "from frame %d", self.path, which, self.index)
 
     def _to_every(self) -> bool:
         """Grab past the frames ``every`` leaves out, to the next one read() gives (False: the end)."""
         if self.capture is None:
             raise DeviceIOError(f"video {self.path}: closed")
+        if self._ended:
+            return False
         while self.index % self.every:
-            if not self.capture.grab():
+            if self.capture.grab():
+                self._decoded_one()
+            elif not self._step_over(False):
                 return False
+            else:
+                continue
             self.index += 1
         return True
 
@@ -226,8 +288,14 @@ class VideoReader:
         out the colour conversion and copy, about half of a 1080p read). :meth:`retrieve`
         then gives its image after all: skip() and retrieve() are read(), with the frame's own
         time known before its image is made."""
-        if not self._to_every() or not self.capture.grab():
-            return None
+        while True:
+            if not self._to_every():
+                return None
+            if self.capture.grab():
+                break
+            if not self._step_over(True):
+                return None
+        self._decoded_one()
         ts = self.capture.get(cv2.CAP_PROP_POS_MSEC)
         return self._stamp(float(ts) if ts and ts > 0 else None)
 

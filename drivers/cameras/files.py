@@ -18,7 +18,8 @@ ahead after each wrap.
 A file that is missing or does not decode (not a video, cut off before its index, no
 frame decodes) fails ``open()`` at once with DeviceNotAvailable (``retry_open`` is
 false: a file does not come back like an unplugged camera). A video that decodes only
-in part plays what decodes; at its end ``incomplete`` says where it stopped (fewer
+in part plays what decodes: a damaged stretch is stepped over (a warning names its frames)
+and the frames after it play; at its end ``incomplete`` says where it stopped (fewer
 frames than the container announces) and a warning is logged once.
 """
 
