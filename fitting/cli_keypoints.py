@@ -325,8 +325,12 @@ def main(args) -> int:
         elif (w, h) != tuple(cam.size_wh):
             # one K and one size per file; a frame of another size would be lifted with the
             # first frame's K (its depth wrong by the size ratio) and dropped by the overlay
-            log.error("%s: frame %d is %dx%d, the frames before it %dx%d: one input must keep "
-                      "one image size", src, i, w, h, *cam.size_wh)  # fmt: skip
+            from mocapd.drivers.cameras.cv2_capture import list_images
+
+            what = f"image {list_images(src)[i].name}" if src.is_dir() else f"frame {i}"
+            log.error("%s: %s is %dx%d, the frames before it %dx%d: one input must keep one image size "
+                      "(resize the images to one size, or give each size's images a folder of its own)",
+                      src, what, w, h, *cam.size_wh)  # fmt: skip
             if writer is not None:
                 writer.release()
             return 2

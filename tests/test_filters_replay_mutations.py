@@ -323,6 +323,22 @@ def test_keypoints_of_a_video_cut_short_say_where_decoding_stopped(tmp_path, mon
     assert any(f"decoding stopped after {n} of the 40 frames" in r.getMessage() for r in caplog.records)
 
 
+def test_keypoints_of_an_image_folder_of_mixed_sizes_name_the_image_of_another_size(tmp_path, monkeypatch, caplog):
+    """It said "frame 2" (the index in the folder's sorted list, whatever files it held):
+    the message names the image."""
+    import cv2
+
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _NobodyDetector)
+    imgs = _images(tmp_path, 2)
+    cv2.imwrite(str(imgs / "f01b.png"), np.zeros((24, 32, 3), np.uint8))
+    (imgs / "notes.txt").write_text("not an image")
+    assert main(["keypoints", str(imgs), "--out", str(tmp_path / "k.npz")]) == 2
+    assert any("image f01b.png is 32x24, the frames before it 64x48" in r.getMessage() for r in caplog.records)
+
+
 # ------------------------------------------------------------------ replay summary
 def _row(seq: int, t_ms: int):
     from mocapd.daemon.pipeline import FrameResult
