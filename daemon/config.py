@@ -817,8 +817,9 @@ def _resolve(base: Config, p: str) -> Path:
 def _check_model_path(m: ModelConfig | None, base: Config, probs: _Problems) -> str:
     """``model.path``: a shipped model's name, or a path (relative to the config file's
     folder) to an .onnx with its .toml spec beside it, or to the spec; refused at load when
-    no spec is found, or the spec's .onnx is missing, naming the key. Returns the path to use."""
-    from mocapd.fitting.onnx_runtime import load_spec, resolve_model_path
+    no spec is found, or the spec's .onnx is missing (or, with detector "blazepose", the
+    person detector it names), naming the key. Returns the path to use."""
+    from mocapd.fitting.onnx_runtime import load_spec, missing_file, resolve_model_path
 
     if m is None:
         return ""
@@ -828,7 +829,10 @@ def _check_model_path(m: ModelConfig | None, base: Config, probs: _Problems) -> 
     try:
         spec = load_spec(resolve_model_path(q))
         if not spec.onnx_path.is_file():  # a spec whose network is missing: run would refuse it
-            raise ModelError(f"model file {spec.onnx_path} (named by {spec.path}) does not exist")
+            raise missing_file(spec.onnx_path, spec.path)
+        det = spec.extra.get("detector", {}).get("file")
+        if m.detector == "blazepose" and det and not (spec.path.parent / det).is_file():  # (as perception)
+            raise missing_file(spec.path.parent / det, spec.path, "person detector")
     except ModelError as e:
         probs.add(("model", "path"), str(e))
     return str(q) if is_path else p

@@ -135,6 +135,24 @@ def resolve_model_path(path_or_name: str | Path) -> Path:
     )
 
 
+def missing_file(path: Path, spec_path: Path, what: str = "model file") -> ModelError:
+    """The error for a network file ``path`` that spec ``spec_path`` names and that is not there;
+    for a shipped spec, how to get the shipped files back (a person detector: how to go on
+    without it)."""
+    msg = f"{what} {path} (named by {spec_path}) does not exist"
+    try:
+        shipped = Path(spec_path).resolve().parent == MODELS_DIR.resolve()
+    except OSError:
+        shipped = False
+    if shipped:
+        msg += ("; this install of mocapd lacks its shipped model files: reinstall mocapd (pip install "
+                "--force-reinstall mocapd), or in a source checkout make them with python3.11 "
+                "tools/export_blazepose.py (models/BLAZEPOSE.md)")
+    if what == "person detector":
+        msg += '; or run without it: [model] detector = "hog" (mocapd keypoints --detector hog)'
+    return ModelError(msg)
+
+
 def _need(d: dict, key: str, where: str):
     if key not in d:
         raise ModelError(f"{where}: missing key {key!r}")
@@ -388,9 +406,7 @@ class OnnxModel:
 
         self.spec = spec if isinstance(spec, ModelSpec) else load_spec(spec)
         if not self.spec.onnx_path.is_file():
-            raise ModelError(
-                f"model file {self.spec.onnx_path} (named by {self.spec.path}) does not exist"
-            )
+            raise missing_file(self.spec.onnx_path, self.spec.path)
         have = set(ort.get_available_providers())
         want = list(providers or ["CPUExecutionProvider"])
         use = [p for p in want if p in have]

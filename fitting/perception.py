@@ -46,7 +46,7 @@ from mocapd.daemon.errors import ModelError
 from mocapd.drivers.frame import Frame
 from mocapd.fitting.decode import decode
 from mocapd.fitting.detector import BlazePoseDetector, Detection, HogDetector
-from mocapd.fitting.onnx_runtime import OnnxModel, load_spec, to_halpe
+from mocapd.fitting.onnx_runtime import OnnxModel, load_spec, missing_file, to_halpe
 from mocapd.fitting.roi import Roi, roi_from_body, roi_from_points
 from mocapd.fitting.types import HALPE_INDEX, Keypoints2p5D
 
@@ -106,7 +106,12 @@ class PersonKeypointDetector:
         self.detector = None
         if cfg.detector == "blazepose":
             f = det_cfg.get("file")
-            if f and (self.spec.path.parent / f).is_file():
+            if f and not (self.spec.path.parent / f).is_file():
+                # the spec names its detector: a missing file is a broken install or spec, not
+                # a model without one (it fell back to OpenCV's far weaker HOG with a warning
+                # that the model "ships no BlazePose detector")
+                raise missing_file(self.spec.path.parent / f, self.spec.path, "person detector")
+            if f:
                 self.detector = BlazePoseDetector(
                     self.spec.path.parent / f, det_cfg, max(1, cfg.intra_op_threads), cfg.providers
                 )

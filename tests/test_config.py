@@ -160,6 +160,7 @@ def test_model_path_resolves_and_must_have_a_spec(tmp_path, monkeypatch):
     assert '"mine.onnx"' in spec
     (tmp_path / "mine.toml").write_text(spec)
     (tmp_path / "mine.onnx").write_bytes(b"")  # (only its presence is checked at load)
+    (tmp_path / "blazepose_detector.onnx").write_bytes(b"")  # (the person detector the spec names: the same)
     (tmp_path / "lost.toml").write_text(spec.replace('"mine.onnx"', '"lost.onnx"'))
     monkeypatch.chdir("/")
     assert load_config(write(tmp_path, '[model]\npath = "blazepose_full"\n')).model.path == "blazepose_full"

@@ -498,3 +498,52 @@ def test_lift_relative_depth_pixels_with_non_square_pixels():
     k3 = lift(Keypoints2p5D("c", 0, uv, z_px, conf), cam, scale_m=1.70, method="rel_depth", depth_unit="pixels")
     ok = conf > 0
     assert k3.xyz_m[ok] == pytest.approx(Xc[ok], abs=1e-9)
+
+
+# --------------------------------------------------------------- missing model files
+def _copy_of_the_shipped_spec(folder, landmark=True, detector=True):
+    """The shipped BlazePose spec in ``folder`` with links to those of its networks asked for."""
+    from mocapd.fitting.onnx_runtime import MODELS_DIR
+
+    folder.mkdir(exist_ok=True)
+    (folder / "blazepose_full.toml").write_text((MODELS_DIR / "blazepose_full.toml").read_text())
+    for f, want in (("blazepose_full.onnx", landmark), ("blazepose_detector.onnx", detector)):
+        if want:
+            (folder / f).symlink_to(MODELS_DIR / f)
+    return folder / "blazepose_full.toml"
+
+
+def test_a_spec_whose_detector_file_is_missing_is_refused_saying_how_to_go_on(tmp_path, caplog):
+    """The spec names its person detector and the file is not there: an error naming the file
+    and the way without it (detector "hog"), not a warning that the model "ships no BlazePose
+    detector" and every start and loss on OpenCV's HOG, a far weaker detector."""
+    spec = _copy_of_the_shipped_spec(tmp_path / "m", detector=False)
+    with pytest.raises(ModelError) as e:
+        PersonKeypointDetector(ModelConfig(path=str(spec)), with_mask=False)
+    msg = str(e.value)
+    assert str(tmp_path / "m" / "blazepose_detector.onnx") in msg and "does not exist" in msg
+    assert 'detector = "hog"' in msg and "--detector hog" in msg
+    # asked for without it: no detector file needed
+    PersonKeypointDetector(ModelConfig(path=str(spec), detector="hog"), with_mask=False)
+
+
+@pytest.mark.parametrize("missing", ["landmark", "detector"])
+def test_a_shipped_model_file_missing_from_the_install_says_how_to_get_it(tmp_path, monkeypatch, missing):
+    """A fresh install without the shipped networks (a partial copy, a checkout without the
+    files): the error says to reinstall, or to export them from a source checkout."""
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.errors import ConfigError
+    from mocapd.fitting import onnx_runtime
+
+    spec = _copy_of_the_shipped_spec(tmp_path / "models", landmark=missing != "landmark",
+                                     detector=missing != "detector")  # fmt: skip
+    monkeypatch.setattr(onnx_runtime, "MODELS_DIR", spec.parent)
+    with pytest.raises(ModelError) as e:
+        PersonKeypointDetector(ModelConfig(), with_mask=False)
+    for msg in (str(e.value),):
+        assert "does not exist" in msg and "reinstall mocapd" in msg and "tools/export_blazepose.py" in msg
+    (tmp_path / "c.toml").write_text("[model]\npath = \"blazepose_full\"\n")
+    with pytest.raises(ConfigError) as e:  # check-config and start-up refuse it, naming the key
+        load_config(tmp_path / "c.toml")
+    ((_f, _line, key, msg),) = e.value.problems
+    assert key == "model.path" and "reinstall mocapd" in msg
