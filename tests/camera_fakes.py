@@ -15,8 +15,10 @@ import types
 import cv2
 import numpy as np
 
-
 # --------------------------------------------------------------------------- V4L2
+_MODE_PROPS = (cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT, cv2.CAP_PROP_FPS)
+
+
 class FakeV4L2Device:
     """One webcam: frames at ``fps`` with a moving bar; kernel timestamps in ms."""
 
@@ -30,6 +32,10 @@ class FakeV4L2Device:
         self.handles = 0         # captures open on the device now (a reconnect needs it free)
         self.last = None         # (image, kernel time ms) of the newest buffer
         self.timestamps = True   # False: CAP_PROP_POS_MSEC stays 0 (a driver without buffer times)
+        #: the (width, height, fps) modes the device has (None: any asked for): asked for one it
+        #: lacks, it keeps its current size, or takes the rate of the size it has (as a UVC driver
+        #: picks the nearest it has; OpenCV's set() still returns True), and get() says which
+        self.modes: list | None = None
 
     def unplug(self):
         self.plugged = False
@@ -90,12 +96,22 @@ class FakeV4L2World:
 
             def set(self, prop, value):
                 self.props[prop] = value
+                d = self._dev
+                if d is not None and d.modes and prop in _MODE_PROPS:
+                    w = self.props.get(cv2.CAP_PROP_FRAME_WIDTH, d.width)
+                    h = self.props.get(cv2.CAP_PROP_FRAME_HEIGHT, d.height)
+                    sized = [m for m in d.modes if m[:2] == (w, h)] or [m for m in d.modes if m[:2] == (d.width, d.height)]
+                    fps = self.props.get(cv2.CAP_PROP_FPS, d.fps)
+                    d.width, d.height, d.fps = next((m for m in sized if m[2] == fps), sized[0] if sized else d.modes[0])
                 return True
 
             def get(self, prop):
+                d = self._dev
                 if prop == cv2.CAP_PROP_POS_MSEC:
-                    d = self._dev
                     return d.last[1] if d is not None and d.last and d.timestamps else 0.0
+                if d is not None and d.modes and prop in _MODE_PROPS:
+                    return float({cv2.CAP_PROP_FRAME_WIDTH: d.width, cv2.CAP_PROP_FRAME_HEIGHT: d.height,
+                                  cv2.CAP_PROP_FPS: d.fps}[prop])
                 return float(self.props.get(prop, 0.0))
 
             def read(self):

@@ -212,6 +212,29 @@ def test_v4l2_applies_format_size_rate_and_one_frame_buffer(v4l2_world):
     assert p[cv2.CAP_PROP_BUFFERSIZE] == 1
 
 
+def test_a_webcam_mode_the_device_lacks_is_said_with_the_mode_it_gives(v4l2_world, caplog):
+    """Asked for 1920x1080 at 60 fps, a webcam that has 640x480 at 30 and 1280x720 at 30 gives
+    640x480 at 30 (OpenCV's set() returns True all the same): a warning at open names both
+    modes and the keys, once (not at each reconnect); the frames are the device's. It was
+    silent: the configured rate set the rig's sync window and the calibration's size was
+    taken for the frames'."""
+    dev = v4l2_world.add(0, width=640, height=480, fps=30.0)
+    dev.modes = [(640, 480, 30.0), (1280, 720, 30.0)]
+    with open_camera(cfg(width=1920, height=1080, fps=60)) as cam:
+        f = cam.read(1.0)
+        assert f is not None and f.image_bgr.shape[:2] == (480, 640)
+        dev.unplug()
+        dev.replug()
+        read_frames(cam, 3)
+        assert cam.stats.reconnects >= 1
+    (w,) = warnings_of(caplog, "asked for 1920x1080 at 60 fps")
+    assert "the device gives 640x480 at 30 fps" in w.getMessage() and "width, height and fps" in w.getMessage()
+    caplog.clear()
+    with open_camera(cfg(width=1280, height=720, fps=30)) as cam:  # a mode it has: no word
+        assert cam.read(1.0).image_bgr.shape[:2] == (720, 1280)
+    assert not warnings_of(caplog, "asked for")
+
+
 def test_kernel_timestamp_conversion_and_backoff():
     from mocapd.drivers.cameras.base import Backoff
     from mocapd.drivers.cameras.v4l2 import device_ms_to_monotonic_ns

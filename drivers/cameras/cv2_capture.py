@@ -77,6 +77,11 @@ class Capture:
     def set(self, prop: int, value: float) -> bool:
         return bool(self._cap.set(prop, value))
 
+    def mode(self) -> tuple[int, int, float]:
+        """(width, height, fps) the device gives now (fps 0: the driver does not say)."""
+        return (int(self.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self.get(cv2.CAP_PROP_FRAME_HEIGHT)),
+                self.get(cv2.CAP_PROP_FPS))
+
     def release(self) -> None:
         self._cap.release()
 

@@ -92,12 +92,33 @@ class V4L2Camera(CameraSource):
     def __init__(self, cfg, camera_model=None):
         super().__init__(cfg, camera_model)
         self._grabber: _Grabber | None = None
+        self._mode_said = False
 
     def _open_internal(self) -> None:
         c = self.cfg
         cap = cv2_capture.open_device(0 if c.device is None else c.device, width=c.width, height=c.height,
                                       fps=c.fps, fourcc=c.fourcc, read_timeout_s=c.read_timeout_s)
+        self._check_mode(cap)
         self._grabber = _Grabber(cap, self.name)
+
+    def _check_mode(self, cap: cv2_capture.Capture) -> None:
+        """Say once when the device gives another size or rate than configured: a UVC driver
+        takes the nearest mode it has and OpenCV's set() still returns True, so a 1920x1080 at
+        60 fps config ran at 640x480 and 30 fps without a word (the configured rate sets the
+        rig's sync window; the frames' own size is used, a calibration of another adapted)."""
+        try:
+            w, h, fps = cap.mode()
+        except Exception:  # noqa: BLE001 - a property the driver does not give: nothing to say
+            return
+        c = self.cfg
+        size_off = w > 0 and h > 0 and (w, h) != (c.width, c.height)
+        fps_off = fps > 0 and abs(fps - c.fps) > 0.5
+        if (size_off or fps_off) and not self._mode_said:
+            self._mode_said = True
+            log.warning("camera %s (v4l2 %s): asked for %dx%d at %g fps, the device gives %dx%d at %g fps "
+                        "(a mode it does not have); set width, height and fps to one it has (v4l2-ctl "
+                        "--list-formats-ext lists them)", self.name, c.device if c.device is not None else 0,
+                        c.width, c.height, c.fps, w, h, fps)  # fmt: skip
 
     def _read_internal(self, timeout: float) -> RawFrame | None:
         if self._grabber is None:
