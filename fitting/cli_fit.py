@@ -116,6 +116,14 @@ def load_input(path) -> dict:
             if a.shape != shape:
                 raise MocapError(f"{path}: {name} must be {shape}, got {a.shape}")
             out[name] = a
+    if "timestamps_ns" in d:  # each frame's time (a variable-rate video's): passed on to OUT
+        raw = d["timestamps_ns"]
+        ts = _numbers(raw, "timestamps_ns", path)
+        if ts.shape != (T,) or not np.isfinite(ts).all():
+            raise MocapError(f"{path}: timestamps_ns must be ({T},), one finite time per frame of kp3d; "
+                             f"got {ts.shape}")  # fmt: skip
+        # (integers as they are: float64 holds ns exactly only up to 2**53, some 104 days)
+        out["timestamps_ns"] = raw.astype(np.int64) if raw.dtype.kind in "iu" else np.round(ts).astype(np.int64)
     if "dist" in d:
         if "K" not in out:
             raise MocapError(f"{path}: dist needs K (and kp2d)")
@@ -166,7 +174,8 @@ def load_input(path) -> dict:
     return out
 
 
-_INPUT_ARRAYS = ("kp3d", "conf", "kp2d", "K", "dist", "kp3d_conf")  # (kp3d_conf: a replay's POSES.npz)
+_INPUT_ARRAYS = ("kp3d", "conf", "kp2d", "K", "dist", "kp3d_conf",  # (kp3d_conf: a replay's POSES.npz)
+                 "timestamps_ns")
 
 
 def _member(z, name: str, path: Path) -> np.ndarray:
@@ -467,7 +476,8 @@ def main(args) -> int:
     w = np.where(np.isfinite(err), c, 0.0)
     mean_err = float((np.where(w > 0, err, 0.0) * w).sum() / max(w.sum(), 1e-12))
     # (the body model's gender, as replay's POSES.npz has it: "neutral" where the model does not say)
-    _save(out_path, {**out, "gender": np.array(getattr(body, "gender", None) or "neutral", dtype="<U16")})
+    times = {"timestamps_ns": data["timestamps_ns"]} if "timestamps_ns" in data else {}  # (IN's frame times)
+    _save(out_path, {**out, **times, "gender": np.array(getattr(body, "gender", None) or "neutral", dtype="<U16")})
     lost = int(np.count_nonzero(out["tracking"] == "lost"))
     ok = out["tracking"] != "lost"
     s = float(np.median(out["scale"][ok])) if ok.any() else 1.0

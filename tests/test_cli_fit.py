@@ -690,3 +690,21 @@ def test_boolean_coordinates_are_refused_a_boolean_conf_is_a_mask(tmp_path, body
     assert not out.exists()
     np.savez(tmp_path / "m.npz", kp3d=kp, conf=np.ones((4, 26), bool))
     assert _fit(tmp_path / "m.npz", out, body_file) == 0 and out.exists()
+
+
+def test_the_frame_times_of_in_go_into_out(tmp_path, body_file, capsys):
+    """`mocapd keypoints` of a variable-rate phone video: its kp.npz holds each frame's time,
+    and OUT keeps them (OUT had no times at all: its poses could not be placed in time, the
+    rate was lost); times that are not one number per frame are refused naming the array."""
+    _body, _th, _trans, kp = _seq(5)
+    ts = np.array([0, 16_666_667, 33_333_333, 83_333_333, 133_333_333], np.int64)
+    inp, out = tmp_path / "kp.npz", tmp_path / "o.npz"
+    np.savez(inp, kp3d=kp, conf=np.ones((5, 26)), timestamps_ns=ts)
+    assert _fit(inp, out, body_file, "--iters", "3") == 0
+    with np.load(out) as z:
+        assert z["timestamps_ns"].dtype == np.int64 and z["timestamps_ns"].tolist() == ts.tolist()
+    out.unlink()
+    np.savez(inp, kp3d=kp, timestamps_ns=ts[:4])
+    assert _fit(inp, out, body_file) == 2
+    _one_error_line(capsys, "timestamps_ns must be (5,)")
+    assert not out.exists()
