@@ -163,6 +163,8 @@ class FakeOakWorld:
         self.loss_error = "xlink"      # what reading a lost device raises: "xlink" or "queue_closed"
         self.platform = "RVC2"         # "RVC4" (OAK4): no alignment on StereoDepth, an ImageAlign node
         self.lens = "Perspective"      # the calibrated lens model of CAM_A ("Fisheye": 4 coefficients)
+        self.search_ms: float | None = None  # depthai's search time for a named device, once read
+        self.searches: list[float] = []      # the search time of each Device(name) that found none
 
     def unplug(self):
         self.plugged = False
@@ -268,10 +270,17 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
     class Device:
         def __init__(self, *args):
             time.sleep(0.01)
+            if args and isinstance(args[0], str) and (not world.plugged or args[0] not in (world.mxid, "")):
+                # depthai searches for a device it is given by name (an IP: no discovery list)
+                # for its search time, DEPTHAI_SEARCH_TIMEOUT ms (read once, at its first
+                # search), default 10 s; recorded, and slept a hundredth of
+                if world.search_ms is None:
+                    world.search_ms = float(os.environ.get("DEPTHAI_SEARCH_TIMEOUT", "10000"))
+                world.searches.append(world.search_ms)
+                time.sleep(world.search_ms / 1e5)
+                raise RuntimeError("Cannot find any device with given deviceInfo")
             if not world.plugged:
                 raise RuntimeError("No available devices")
-            if args and isinstance(args[0], str) and args[0] not in (world.mxid, ""):
-                raise RuntimeError(f"Cannot find device with id {args[0]}")
             if args and isinstance(args[0], DeviceInfo) and args[0].deviceId != world.mxid:
                 raise RuntimeError(f"Cannot find device with id {args[0].deviceId}")
             self._closed = False

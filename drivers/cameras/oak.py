@@ -23,6 +23,9 @@ fake ``depthai`` module with the v3 shape in ``sys.modules``). The pipeline:
 - ``ImgFrame.getTimestamp()`` is on depthai's host clock (``dai.Clock``);
   the offset to ``time.monotonic_ns()`` is measured at start-up, so frame
   times are host monotonic ns;
+- a device given by IP (PoE) is opened by ``dai.Device(ip)``, whose search lasts depthai's
+  ``DEPTHAI_SEARCH_TIMEOUT``: set (unless the environment has it) to the first camera's
+  ``open_timeout_s`` (at most depthai's own 10 s), so one attempt keeps to its bound;
 - an X_LINK error (or any depthai runtime error, or ``QueueException`` from a
   queue depthai closed) while reading is a device failure: the base class
   closes the pipeline and rebuilds it with back-off.
@@ -33,6 +36,7 @@ from __future__ import annotations
 import datetime
 import ipaddress
 import logging
+import os
 import time
 from collections import deque
 
@@ -44,6 +48,9 @@ from mocapd.drivers.cameras.base import CameraSource, RawFrame
 log = logging.getLogger("mocapd.cameras")
 
 STEREO_SIZE = (640, 400)
+#: depthai's search time for a device given by name or IP (ms; read once per process, at its
+#: first search; default 10 s)
+SEARCH_TIMEOUT_ENV = "DEPTHAI_SEARCH_TIMEOUT"
 
 
 def _import_depthai():
@@ -96,6 +103,11 @@ class OakCamera(CameraSource):
         want = None if c.device in (None, "") else str(c.device)
         try:
             if want is not None and _is_ip(want):      # a PoE device by IP: no discovery list
+                # depthai searches for it for its search time, 10 s by default: one attempt of
+                # a 5 s open_timeout_s took 10 s, each reconnect of a lost PoE OAK as long. The
+                # first camera's open_timeout_s (at most depthai's 10 s), unless the user's
+                # environment sets it
+                os.environ.setdefault(SEARCH_TIMEOUT_ENV, str(max(100, round(min(c.open_timeout_s, 10.0) * 1000))))
                 self._device = dai.Device(want)
             else:
                 # discovery is quick; dai.Device() itself would search for ~10 s, past open_timeout_s
