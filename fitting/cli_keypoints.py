@@ -371,6 +371,14 @@ def main(args) -> int:
         videos = sorted(p.name for p in src.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES) if src.is_dir() else []
         hint = f": a folder of videos ({', '.join(videos)}), not of images; give one video file as the input" \
             if videos else ""
+        if src.is_dir() and not videos:
+            from mocapd.drivers.cameras.cv2_capture import IMAGE_SUFFIXES, list_images
+
+            others = [p for p in src.iterdir() if p.is_file()] if not list_images(src) else []
+            if others:  # (a phone's photos are HEIC, which OpenCV does not read)
+                kinds = sorted({p.suffix or "no suffix" for p in others})
+                hint = (f": no images of the kinds read ({', '.join(IMAGE_SUFFIXES)}), {len(others)} other "
+                        f"files ({', '.join(kinds[:8])}); convert the images to one of those")
         log.error("no frames read from %s%s", src, hint)
         return 2
     arrays = dict(

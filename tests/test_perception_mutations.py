@@ -1139,6 +1139,21 @@ def test_keypoints_verb_on_a_folder_of_videos_says_to_give_the_video(tmp_path, m
     assert "give one video file as the input" in err
 
 
+def test_keypoints_verb_on_a_folder_of_photos_it_cannot_read_names_their_kind(tmp_path, monkeypatch, capfd):
+    """A phone's photos are HEIC: a folder of them said only "no frames read from photos"."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
+    (tmp_path / "photos").mkdir()
+    for n in ("IMG_0001.HEIC", "IMG_0002.HEIC", "notes.txt"):
+        (tmp_path / "photos" / n).write_bytes(b"\0" * 16)
+    assert main(["keypoints", str(tmp_path / "photos"), "--out", str(tmp_path / "k.npz")]) == 2
+    err = capfd.readouterr().err
+    assert f"no frames read from {tmp_path / 'photos'}" in err
+    assert "no images of the kinds read (.jpg, .jpeg, .png" in err and "3 other files (.HEIC, .txt)" in err
+
+
 def test_keypoints_verb_on_a_recording_points_to_replay(tmp_path, capfd):
     """An .mcap was reported as a video that "cannot be decoded"."""
     from mocapd.daemon.cli import main
