@@ -435,6 +435,7 @@ def test_a_damaged_stretch_of_a_video_is_stepped_over_not_its_end(tmp_path, capl
         while (f := cam.read(1.0)) is not None:
             got.append(f.meta["index"])
         assert cam.at_end and cam.incomplete is None
+        assert cam.skipped == 3  # (replay's summary: "v skipped  3 frame(s) that do not decode")
     assert got == [i for i in range(30) if i not in (11, 12, 20)]
 
 

@@ -310,6 +310,8 @@ class VideoFileCamera(_TimelineSource):
         self._first: tuple[int, int, np.ndarray] | None = None
         self._fps = cfg.fps
         self.frame_count: int | None = None
+        #: frames of the file that do not decode, stepped over (its first pass; replay's summary)
+        self.skipped = 0
 
     def _open_internal(self) -> None:
         if self._reader is not None:
@@ -349,6 +351,8 @@ class VideoFileCamera(_TimelineSource):
             except DeviceIOError as e:
                 raise DeviceIOError(f"camera {self.name}: {e}") from e
             r = None if img is None else (*g, img)
+        if not self.loops:
+            self.skipped = len(self._reader.undecodable)
         if r is None:
             self._check_complete()
             raise EndOfStream()
