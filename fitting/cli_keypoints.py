@@ -315,6 +315,7 @@ def main(args) -> int:
         # one row per frame of the input: a frame that did not decode between two that did
         # is one, missing, at its share of the time between them (it was left out, and the
         # rows after it no longer the input's frames)
+        gap = i - len(rows["timestamps_ns"])
         for j in range(len(rows["timestamps_ns"]), i):
             undecoded.append(j)
             missing_row(int(round(last[1] + (ts - last[1]) * (j - last[0]) / (i - last[0]))))
@@ -359,6 +360,8 @@ def main(args) -> int:
                 if not writer.isOpened():
                     log.error("cannot write overlay video %s", overlay)
                     return 2
+            for _ in range(gap):  # a frame that did not decode: black, so frame k is still row k
+                writer.write(np.zeros_like(img))
             writer.write(
                 draw_skeleton(img, rows["kp2d"][-1], rows["conf"][-1]) if rows["found"][-1] else img
             )

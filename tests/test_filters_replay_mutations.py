@@ -299,12 +299,20 @@ def test_keypoints_of_a_damaged_video_keep_one_row_per_frame_and_mark_the_undeco
     _SeenDetector.seen = []
     video = video_with_damaged_frames(tmp_path / "v.avi", 30, (11, 12, 20))
     out = tmp_path / "k.npz"
-    assert main(["keypoints", str(video), "--out", str(out)]) == 0
+    assert main(["keypoints", str(video), "--out", str(out), "--overlay", str(tmp_path / "o.avi")]) == 0
     z = np.load(out)
     assert np.abs(z["timestamps_ns"] - np.round(np.arange(30) * 1e9 / 30)).max() <= 1  # (interpolated: 1 ns)
     assert z["kp2d"].shape == (30, N_KP, 2) and np.isnan(z["kp2d"]).all() and not z["found"].any()
     assert len(_SeenDetector.seen) == 27 and abs(_SeenDetector.seen[-1] - 6 * 29) <= 3
     assert "3 did not decode (frames 11-12, 20: missing)" in capsys.readouterr().out
+    import cv2  # the overlay keeps frame k = row k: the undecodable frames black
+
+    cap = cv2.VideoCapture(str(tmp_path / "o.avi"))
+    means = []
+    while (r := cap.read())[0]:
+        means.append(int(r[1].mean()))
+    cap.release()
+    assert len(means) == 30 and [k for k, m in enumerate(means) if m == 0] == [0, 11, 12, 20]
 
 
 def test_keypoints_of_a_video_cut_short_say_where_decoding_stopped(tmp_path, monkeypatch, capsys, caplog):
