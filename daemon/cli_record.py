@@ -53,6 +53,7 @@ class _Stop:
     def __init__(self, doing: str = "closing the recording", logger: logging.Logger = log):
         self.event = threading.Event()
         self.doing, self.log = doing, logger
+        self.signame: str | None = None  # the signal that stopped it ("SIGINT")
         self._old: dict = {}
 
     def __enter__(self):
@@ -64,7 +65,8 @@ class _Stop:
     def _handle(self, signum, frame):
         if self.event.is_set() and signum == signal.SIGINT:
             raise KeyboardInterrupt
-        self.log.info("%s: stopping, %s", signal.Signals(signum).name, self.doing)
+        self.signame = signal.Signals(signum).name
+        self.log.info("%s: stopping, %s", self.signame, self.doing)
         self.event.set()
 
     def __exit__(self, *exc):

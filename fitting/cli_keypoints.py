@@ -309,62 +309,73 @@ def main(args) -> int:
     report: dict = {}
     undecoded: list[int] = []  # the frames that did not decode: rows of their own, missing
     last = (0, 0)  # (index, time) of the frame before the next: frame 0 is at time 0
-    for i, ts, img in _frames(src, args.fps, report):
-        if args.max_frames and i >= args.max_frames:
-            break
-        # one row per frame of the input: a frame that did not decode between two that did
-        # is one, missing, at its share of the time between them (it was left out, and the
-        # rows after it no longer the input's frames)
-        gap = i - len(rows["timestamps_ns"])
-        for j in range(len(rows["timestamps_ns"]), i):
-            undecoded.append(j)
-            missing_row(int(round(last[1] + (ts - last[1]) * (j - last[0]) / (i - last[0]))))
-        last = (i, ts)
-        h, w = img.shape[:2]
-        if cam is None:
-            cam = _camera_model(args, name, (w, h))
-        elif (w, h) != tuple(cam.size_wh):
-            # one K and one size per file; a frame of another size would be lifted with the
-            # first frame's K (its depth wrong by the size ratio) and dropped by the overlay
-            from mocapd.drivers.cameras.cv2_capture import list_images
+    from mocapd.daemon.cli_record import _Stop
 
-            what = f"image {list_images(src)[i].name}" if src.is_dir() else f"frame {i}"
-            log.error("%s: %s is %dx%d, the frames before it %dx%d: one input must keep one image size "
-                      "(resize the images to one size, or give each size's images a folder of its own)",
-                      src, what, w, h, *cam.size_wh)  # fmt: skip
-            if writer is not None:
-                writer.release()
-            return 2
-        kp = det.process(Frame(name, img, ts, i, camera_model=cam))
-        if kp is None:
-            missing_row(ts)
-        else:
-            rows["timestamps_ns"].append(ts)
-            k3 = lift(kp, cam, scale_m=args.stature, depth_unit=det.depth_unit)
-            # a keypoint the lifting could not place is missing (conf 0), as `mocapd fit` reads
-            # it; a missing keypoint is NaN everywhere (the model's head top and small toes,
-            # which it does not give, were (0, 0) px and the pelvis' 3D position)
-            conf = np.where(np.isfinite(k3.xyz_m).all(-1), kp.conf, 0.0)
-            miss = conf <= 0
-            rows["kp2d"].append(np.where(miss[:, None], np.nan, kp.uv_px))
-            rows["conf"].append(conf)
-            rows["kp3d"].append(np.where(miss[:, None], np.nan, k3.xyz_m))
-            rows["found"].append(bool((kp.conf > 0).any()))  # (a region without one keypoint is no person)
-            rows["presence"].append(kp.presence)
-            rows["rel_depth"].append(np.where(miss, np.nan, kp.rel_depth))
-        if overlay is not None:
-            if writer is None:
-                writer = cv2.VideoWriter(
-                    str(overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
+    # Ctrl-C or SIGTERM: the frames processed are written (a KeyboardInterrupt lost the run's
+    # work, no npz); a second Ctrl-C exits at once
+    stopped = None
+    frames = _frames(src, args.fps, report)
+    with _Stop("writing the keypoints of the frames processed", log) as stop:
+        for i, ts, img in frames:
+            if args.max_frames and i >= args.max_frames:
+                break
+            # one row per frame of the input: a frame that did not decode between two that did
+            # is one, missing, at its share of the time between them (it was left out, and the
+            # rows after it no longer the input's frames)
+            gap = i - len(rows["timestamps_ns"])
+            for j in range(len(rows["timestamps_ns"]), i):
+                undecoded.append(j)
+                missing_row(int(round(last[1] + (ts - last[1]) * (j - last[0]) / (i - last[0]))))
+            last = (i, ts)
+            h, w = img.shape[:2]
+            if cam is None:
+                cam = _camera_model(args, name, (w, h))
+            elif (w, h) != tuple(cam.size_wh):
+                # one K and one size per file; a frame of another size would be lifted with the
+                # first frame's K (its depth wrong by the size ratio) and dropped by the overlay
+                from mocapd.drivers.cameras.cv2_capture import list_images
+
+                what = f"image {list_images(src)[i].name}" if src.is_dir() else f"frame {i}"
+                log.error("%s: %s is %dx%d, the frames before it %dx%d: one input must keep one image size "
+                          "(resize the images to one size, or give each size's images a folder of its own)",
+                          src, what, w, h, *cam.size_wh)  # fmt: skip
+                if writer is not None:
+                    writer.release()
+                return 2
+            kp = det.process(Frame(name, img, ts, i, camera_model=cam))
+            if kp is None:
+                missing_row(ts)
+            else:
+                rows["timestamps_ns"].append(ts)
+                k3 = lift(kp, cam, scale_m=args.stature, depth_unit=det.depth_unit)
+                # a keypoint the lifting could not place is missing (conf 0), as `mocapd fit` reads
+                # it; a missing keypoint is NaN everywhere (the model's head top and small toes,
+                # which it does not give, were (0, 0) px and the pelvis' 3D position)
+                conf = np.where(np.isfinite(k3.xyz_m).all(-1), kp.conf, 0.0)
+                miss = conf <= 0
+                rows["kp2d"].append(np.where(miss[:, None], np.nan, kp.uv_px))
+                rows["conf"].append(conf)
+                rows["kp3d"].append(np.where(miss[:, None], np.nan, k3.xyz_m))
+                rows["found"].append(bool((kp.conf > 0).any()))  # (a region without one keypoint is no person)
+                rows["presence"].append(kp.presence)
+                rows["rel_depth"].append(np.where(miss, np.nan, kp.rel_depth))
+            if overlay is not None:
+                if writer is None:
+                    writer = cv2.VideoWriter(
+                        str(overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
+                    )
+                    if not writer.isOpened():
+                        log.error("cannot write overlay video %s", overlay)
+                        return 2
+                for _ in range(gap):  # a frame that did not decode: black, so frame k is still row k
+                    writer.write(np.zeros_like(img))
+                writer.write(
+                    draw_skeleton(img, rows["kp2d"][-1], rows["conf"][-1]) if rows["found"][-1] else img
                 )
-                if not writer.isOpened():
-                    log.error("cannot write overlay video %s", overlay)
-                    return 2
-            for _ in range(gap):  # a frame that did not decode: black, so frame k is still row k
-                writer.write(np.zeros_like(img))
-            writer.write(
-                draw_skeleton(img, rows["kp2d"][-1], rows["conf"][-1]) if rows["found"][-1] else img
-            )
+            if stop.event.is_set():
+                stopped = (stop.signame, i)
+                break
+    frames.close()  # (the video closed now, where a loop stopped early)
     if writer is not None:
         writer.release()
     T = len(rows["timestamps_ns"])
@@ -414,11 +425,13 @@ def main(args) -> int:
     found = int(np.sum(rows["found"]))
     which = f"frame{'s' if len(undecoded) > 1 else ''} {_ranges(undecoded)}"
     bad = f", {len(undecoded)} did not decode ({which}: missing)" if undecoded else ""
-    stopped = report.get("stopped")
-    if stopped is not None and not (args.max_frames and T >= args.max_frames):
+    cut = report.get("stopped")
+    if cut is not None and not (args.max_frames and T >= args.max_frames):
         log.warning("%s: decoding stopped after %d of the %d frames the file announces (it is cut off or "
-                    "corrupt from frame %d on): the keypoints end there", src, *stopped, stopped[0])
-        bad += f", decoding stopped at frame {stopped[0]} of {stopped[1]}"
+                    "corrupt from frame %d on): the keypoints end there", src, *cut, cut[0])
+        bad += f", decoding stopped at frame {cut[0]} of {cut[1]}"
+    if stopped is not None:
+        bad += f", stopped ({stopped[0]}) after frame {stopped[1]}"
     print(
         f"{src}: {T} frames, person in {found} ({100.0 * found / T:.1f} %){bad}, detector runs {det.detections}; "
         f"wrote {out}"

@@ -331,20 +331,30 @@ def test_keypoints_of_a_video_cut_short_say_where_decoding_stopped(tmp_path, mon
     assert any(f"decoding stopped after {n} of the 40 frames" in r.getMessage() for r in caplog.records)
 
 
-def test_keypoints_of_an_image_folder_of_mixed_sizes_name_the_image_of_another_size(tmp_path, monkeypatch, caplog):
-    """It said "frame 2" (the index in the folder's sorted list, whatever files it held):
-    the message names the image."""
-    import cv2
+class _InterruptedDetector(_NobodyDetector):
+    """Finds nobody; at its fourth frame the user presses Ctrl-C (a SIGINT to the process)."""
 
+    def process(self, frame):
+        import os
+        import signal
+
+        if frame.seq == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+
+
+def test_keypoints_interrupted_write_the_frames_processed(tmp_path, monkeypatch, capsys):
+    """Ctrl-C (or SIGTERM) part way through a long video: the frames processed are written and
+    the summary says it was stopped (it was a KeyboardInterrupt: exit 130, no npz, the run's
+    work lost), as replay does."""
     from mocapd.daemon.cli import main
     from mocapd.fitting import perception
 
-    monkeypatch.setattr(perception, "PersonKeypointDetector", _NobodyDetector)
-    imgs = _images(tmp_path, 2)
-    cv2.imwrite(str(imgs / "f01b.png"), np.zeros((24, 32, 3), np.uint8))
-    (imgs / "notes.txt").write_text("not an image")
-    assert main(["keypoints", str(imgs), "--out", str(tmp_path / "k.npz")]) == 2
-    assert any("image f01b.png is 32x24, the frames before it 64x48" in r.getMessage() for r in caplog.records)
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _InterruptedDetector)
+    out = tmp_path / "k.npz"
+    assert main(["keypoints", str(_images(tmp_path, 8)), "--out", str(out)]) == 0
+    assert len(np.load(out)["timestamps_ns"]) == 4
+    assert "stopped (SIGINT) after frame 3" in capsys.readouterr().out
 
 
 # ------------------------------------------------------------------ replay summary
@@ -541,7 +551,7 @@ def test_keypoints_refuses_an_input_whose_frames_change_size(tmp_path, monkeypat
     cv2.imwrite(str(d / "f02.png"), np.zeros((24, 32, 3), np.uint8))
     out = tmp_path / "k.npz"
     assert main(["keypoints", str(d), "--out", str(out)]) == 2
-    assert "frame 2 is 32x24, the frames before it 64x48" in capfd.readouterr().err
+    assert "image f02.png is 32x24, the frames before it 64x48" in capfd.readouterr().err
     assert not out.exists()
 
 
