@@ -50,7 +50,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--hfov",
         type=number_arg(float, 1, 179),  # the range the daemon config's hfov_deg allows
         default=None,
-        help=f"horizontal FOV (deg, 1..179; default {DEFAULT_HFOV:g}) when no calibration is given",
+        help=f"horizontal FOV (deg, 1..179; default {DEFAULT_HFOV:g}) when no calibration is given: across the "
+        "frames' width as read (a portrait video's narrow side: a phone's ~70 deg landscape FOV is ~43 there)",
     )
     p.add_argument("--overlay", help="write a video with the skeleton drawn on each frame")
     p.add_argument(
