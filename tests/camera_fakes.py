@@ -587,3 +587,55 @@ def video_with_damaged_frames(path, n: int, bad: tuple[int, ...], fps: float = 3
         at += 8 + size + (size & 1)
     path.write_bytes(bytes(data))
     return path
+
+
+class FakeVideoFile:
+    """``cv2.VideoCapture`` of a video file whose frames are at ``pts_ms`` (the container's
+    frame times, as ``CAP_PROP_POS_MSEC`` gives them after each read) and whose header says
+    ``fps``; frame i is 8x8 of grey level i % 256. Install with :meth:`install` (opens of any
+    other path go to OpenCV)."""
+
+    def __init__(self, path, pts_ms, fps: float):
+        self.path, self.pts_ms, self.fps = str(path), list(pts_ms), float(fps)
+
+    def install(self, monkeypatch) -> FakeVideoFile:
+        from mocapd.drivers.cameras import cv2_capture
+
+        fake, real = self, cv2_capture.VideoCapture
+
+        def capture(src, *a):
+            return fake._Capture(fake) if str(src) == fake.path else real(src, *a)
+
+        monkeypatch.setattr(cv2_capture, "VideoCapture", capture)
+        return self
+
+    class _Capture:
+        def __init__(self, f):
+            self.f, self.i, self.cur = f, 0, None
+
+        def isOpened(self):
+            return True
+
+        def grab(self):
+            if self.i >= len(self.f.pts_ms):
+                return False
+            self.cur, self.i = self.i, self.i + 1
+            return True
+
+        def retrieve(self):
+            return (True, np.full((8, 8, 3), self.cur % 256, np.uint8)) if self.cur is not None else (False, None)
+
+        def read(self):
+            return self.retrieve() if self.grab() else (False, None)
+
+        def get(self, prop):
+            if prop == cv2.CAP_PROP_POS_MSEC:
+                return self.f.pts_ms[self.cur] if self.cur is not None else 0.0
+            if prop == cv2.CAP_PROP_FPS:
+                return self.f.fps
+            if prop == cv2.CAP_PROP_FRAME_COUNT:
+                return float(len(self.f.pts_ms))
+            return 0.0
+
+        def release(self):
+            pass

@@ -439,6 +439,26 @@ def test_a_damaged_stretch_of_a_video_is_stepped_over_not_its_end(tmp_path, capl
     assert got == [i for i in range(30) if i not in (11, 12, 20)]
 
 
+def test_a_variable_rate_video_keeps_its_own_frame_times_however_far_from_its_header_rate(tmp_path, monkeypatch):
+    """A long phone video in low light: 3000 frames at 24 fps, then 3000 at 30, the header says
+    30. From frame 1200 on the container's times ran more than 10 s ahead of index / 30, and
+    were replaced by index / 30 until the end (frame 3000, at 125 s, said 100 s); a time that
+    jumps far ahead of the one before it (a corrupt pts) is still not taken."""
+    from mocapd.drivers.cameras.cv2_capture import VideoReader
+    from tests.camera_fakes import FakeVideoFile
+
+    path = tmp_path / "phone.mp4"
+    path.write_bytes(b"\0" * 64)
+    pts = [i * 1000 / 24 for i in range(3000)] + [125_000 + i * 1000 / 30 for i in range(3000)]
+    FakeVideoFile(path, pts, 30.0).install(monkeypatch)
+    got = [t for _, t, _ in VideoReader(path)]
+    assert np.abs(np.array(got) - np.round(np.array(pts) * 1e6)).max() <= 1
+    bad = pts[:10] + [10 * 1000 / 24 + 3.6e6] + [(10 + k) * 1000 / 24 for k in range(1, 10)]  # an hour on
+    FakeVideoFile(path, bad, 24.0).install(monkeypatch)
+    got = [t for _, t, _ in VideoReader(path)]
+    assert got[10] < got[11] == round(bad[11] * 1e6) and got[10] < 1e9
+
+
 def test_image_folders_read_numbers_by_value(tmp_path):
     """ffmpeg's ``frame%d.png`` (unpadded) is 1, 2, ..., 10, 11, 12: by plain name order it
     read 1, 10, 11, 12, 2, ... (frames scrambled, the tracker jumping; audit)."""

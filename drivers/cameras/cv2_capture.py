@@ -315,13 +315,17 @@ class VideoReader:
             return None
 
     def _stamp(self, pos_ms: float | None) -> tuple[int, int]:
-        """(index, pts_ns) of the frame just read: the container's time while it moves forward."""
+        """(index, pts_ns) of the frame just read: the container's time while it moves forward,
+        within 10 s of index / fps or of the frame before (a time further ahead of both is a
+        corrupt one: index / fps). A variable-rate video's times may run far from index / fps
+        (a long phone video in low light: 24 fps for minutes under a header's 30), and
+        were replaced by it wherever they were more than 10 s ahead."""
         i = self.index
         self.index += 1
         pts = int(round(i * 1e9 / self.fps))
         if pos_ms is not None:
             t = int(round(pos_ms * 1e6))
-            if self._last_pts < t < pts + 10_000_000_000:
+            if self._last_pts < t and (t < pts + 10_000_000_000 or t - self._last_pts < 10_000_000_000):
                 pts = t
         if i:
             pts = max(pts, self._last_pts + 1)
