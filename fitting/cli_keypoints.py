@@ -11,7 +11,7 @@ Runs perception (and lifting) on a video file or an image folder and writes
   ``keypoint_names`` (the Halpe-26 order): ``mocapd fit`` takes the file as it is.
 
 One row per frame of the input: a frame (or image) that does not decode is a row of its own,
-missing, at its share of the time between its neighbours; a video whose decoding stops before
+missing, where the times of the frames around it leave room for it; a video whose decoding stops before
 the end it announces is said so (a warning and the summary line).
 
 Without ``--camera-calib`` the intrinsics come from ``--hfov`` (degrees).
@@ -308,8 +308,9 @@ def main(args) -> int:
         rows["rel_depth"].append(np.full(N_KP, np.nan))
 
     report: dict = {}
-    undecoded: list[int] = []  # the frames that did not decode: rows of their own, missing
-    last = (0, 0)  # (index, time) of the frame before the next: frame 0 is at time 0
+    undecoded: list[int] = []  # the rows of frames that did not decode (missing)
+    last: tuple[int, float] = (-1, -1e9 / fps)  # (reader's index, time) of the frame before: one before frame 0
+    lost = 0  # reads that failed whose frames have no row yet
     from mocapd.daemon.cli_record import _Stop
 
     # Ctrl-C or SIGTERM: the frames processed are written (a KeyboardInterrupt lost the run's
@@ -320,13 +321,18 @@ def main(args) -> int:
         for i, ts, img in frames:
             if args.max_frames and i >= args.max_frames:
                 break
-            # one row per frame of the input: a frame that did not decode between two that did
-            # is one, missing, at its share of the time between them (it was left out, and the
-            # rows after it no longer the input's frames)
-            gap = i - len(rows["timestamps_ns"])
-            for j in range(len(rows["timestamps_ns"]), i):
-                undecoded.append(j)
-                missing_row(int(round(last[1] + (ts - last[1]) * (j - last[0]) / (i - last[0]))))
+            # one row per frame of the input: the frames that did not decode are rows of their
+            # own, missing, where the times of the frames that did leave room for them, at most
+            # as many as reads failed (they were left out, and the rows after them no longer the
+            # input's frames). An H.264 decoder's first frame after a damaged stretch may be the
+            # one after the last good frame (its delay), and a frame after it lost without a
+            # failed read: the times place them, not the count of reads
+            lost += i - last[0] - 1
+            gap = min(lost, max(0, round((ts - last[1]) * fps / 1e9) - 1))
+            for k in range(1, gap + 1):
+                undecoded.append(len(rows["timestamps_ns"]))
+                missing_row(int(round(last[1] + (ts - last[1]) * k / (gap + 1))))
+            lost -= gap
             last = (i, ts)
             h, w = img.shape[:2]
             if cam is None:

@@ -590,13 +590,15 @@ def video_with_damaged_frames(path, n: int, bad: tuple[int, ...], fps: float = 3
 
 
 class FakeVideoFile:
-    """``cv2.VideoCapture`` of a video file whose frames are at ``pts_ms`` (the container's
-    frame times, as ``CAP_PROP_POS_MSEC`` gives them after each read) and whose header says
-    ``fps``; frame i is 8x8 of grey level i % 256. Install with :meth:`install` (opens of any
-    other path go to OpenCV)."""
+    """``cv2.VideoCapture`` of a video file whose reads give frames at ``pts_ms`` (the
+    container's frame times, as ``CAP_PROP_POS_MSEC`` gives them after each read; None: that
+    read fails, as in a damaged stretch) and whose header says ``fps`` and ``frame_count``
+    (default: one per read); the frame of read i is 8x8 of grey level i % 256. Install with
+    :meth:`install` (opens of any other path go to OpenCV)."""
 
-    def __init__(self, path, pts_ms, fps: float):
+    def __init__(self, path, pts_ms, fps: float, frame_count: int | None = None):
         self.path, self.pts_ms, self.fps = str(path), list(pts_ms), float(fps)
+        self.frame_count = len(self.pts_ms) if frame_count is None else frame_count
 
     def install(self, monkeypatch) -> FakeVideoFile:
         from mocapd.drivers.cameras import cv2_capture
@@ -620,6 +622,9 @@ class FakeVideoFile:
             if self.i >= len(self.f.pts_ms):
                 return False
             self.cur, self.i = self.i, self.i + 1
+            if self.f.pts_ms[self.cur] is None:
+                self.cur = None
+                return False
             return True
 
         def retrieve(self):
@@ -634,7 +639,7 @@ class FakeVideoFile:
             if prop == cv2.CAP_PROP_FPS:
                 return self.f.fps
             if prop == cv2.CAP_PROP_FRAME_COUNT:
-                return float(len(self.f.pts_ms))
+                return float(self.f.frame_count)
             return 0.0
 
         def release(self):

@@ -315,6 +315,31 @@ def test_keypoints_of_a_damaged_video_keep_one_row_per_frame_and_mark_the_undeco
     assert len(means) == 30 and [k for k, m in enumerate(means) if m == 0] == [0, 11, 12, 20]
 
 
+def test_keypoints_of_a_damaged_h264_stretch_put_the_missing_rows_where_the_frames_are_missing(
+        tmp_path, monkeypatch, capsys):
+    """An H.264 decoder after a damaged stretch (as OpenCV reads the Pose2Sim demo with 20 kB
+    zeroed): 4 reads fail, the next gives frame 36 (the decoder's delay, not a frame lost),
+    then 40, 41, 42, 43, 45, ...: frames 37-39 and 44 are lost, the last without a failed read.
+    The missing rows go where the frames' times leave them (at most as many as reads failed):
+    rows 37-39 and 44, each row at its frame's time (four missing rows were put between frames
+    35 and 36, within one frame period, and every row after was four frames off)."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+    from tests.camera_fakes import FakeVideoFile
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _NobodyDetector)
+    t = [k * 1000 / 60 for k in range(100)]
+    reads = t[:36] + [None] * 4 + t[36:37] + t[40:44] + t[45:]
+    video = tmp_path / "phone.mp4"
+    video.write_bytes(b"\0" * 64)
+    FakeVideoFile(video, reads, 60.0, frame_count=100).install(monkeypatch)
+    out = tmp_path / "k.npz"
+    assert main(["keypoints", str(video), "--out", str(out)]) == 0
+    z = np.load(out)
+    assert np.abs(z["timestamps_ns"] - np.round(np.array(t) * 1e6)).max() <= 1
+    assert "4 did not decode (frames 37-39, 44: missing)" in capsys.readouterr().out
+
+
 def test_keypoints_of_a_video_cut_short_say_where_decoding_stopped(tmp_path, monkeypatch, capsys, caplog):
     """A 40-frame video cut in half: the rows end where decoding stopped, and the warning and
     the summary say so (it was exit 0 with "19 frames", as if that were the whole video)."""

@@ -216,7 +216,8 @@ class VideoReader:
         self.every = max(1, int(every))
         self.index = 0  # index of the next frame
         self._last_pts = -1
-        #: the indices of the frames read() was to give that did not decode (stepped over)
+        #: the indices of the reads of frames read() was to give that failed (stepped over; an
+        #: inter-frame codec's decoder may still lose others without a failed read)
         self.undecodable: list[int] = []
         self._decoded = 0  # frames that decoded (grabbed or read)
         self._bad_start = 0  # the first frame of the run of frames that do not decode
@@ -267,9 +268,11 @@ class VideoReader:
         bad, self._bad, self._bad_run = self._bad, [], 0
         if bad:
             self.undecodable += bad
-            which = f"frame {bad[0]} does" if len(bad) == 1 else f"frames {bad[0]}-{bad[-1]} do"
-            log.warning("video %s: %s not decode (the file is damaged there); stepped over, reading on "
-                        "from frame %d", self.path, which, self.index)
+            # (by the count of reads: an H.264 decoder may give the frame after the last good one
+            # after its failed reads, and lose one after without a failure; the frames' times say)
+            which = f"frame {bad[0]} does" if len(bad) == 1 else f"{len(bad)} frames from frame {bad[0]} on do"
+            log.warning("video %s: %s not decode (the file is damaged there); stepped over, reading on",
+                        self.path, which)
 
     def _to_every(self) -> bool:
         """Grab past the frames ``every`` leaves out, to the next one read() gives (False: the end)."""
