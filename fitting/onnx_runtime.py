@@ -130,8 +130,13 @@ def resolve_model_path(path_or_name: str | Path) -> Path:
                 return c
         except OSError as e:  # is_file() raises for all but "not there" (a name too long, no permission)
             raise ModelError(f"model {str(path_or_name)!r}: cannot read {c}: {e.strerror or e}") from e
+    try:
+        shipped = sorted(f.stem for f in MODELS_DIR.glob("*.toml"))
+    except OSError:
+        shipped = []
     raise ModelError(
         f"model {str(path_or_name)!r}: no spec found (looked for {', '.join(map(str, cands))})"
+        + (f"; the shipped models: {', '.join(shipped)}" if shipped else "")
     )
 
 

@@ -513,6 +513,13 @@ def _copy_of_the_shipped_spec(folder, landmark=True, detector=True):
     return folder / "blazepose_full.toml"
 
 
+def test_a_model_name_that_is_not_shipped_names_the_shipped_ones():
+    """--model blazepose_ful (a typo): the error names the shipped models, not only the two
+    paths looked at."""
+    with pytest.raises(ModelError, match=r"no spec found .*; the shipped models: blazepose_full"):
+        load_spec("blazepose_ful")
+
+
 def test_a_spec_whose_detector_file_is_missing_is_refused_saying_how_to_go_on(tmp_path, caplog):
     """The spec names its person detector and the file is not there: an error naming the file
     and the way without it (detector "hog"), not a warning that the model "ships no BlazePose
