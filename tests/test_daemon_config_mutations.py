@@ -130,6 +130,7 @@ def test_a_model_path_without_a_suffix_is_a_path_relative_to_the_config(tmp_path
     (tmp_path / "nets").mkdir()
     (tmp_path / "nets" / "mine.toml").write_text(spec)
     (tmp_path / "nets" / "mine.onnx").write_bytes(b"")  # (only its presence is checked at load)
+    (tmp_path / "nets" / "blazepose_detector.onnx").write_bytes(b"")  # (the detector the spec names: the same)
     monkeypatch.chdir("/")
     cfg = load_config(_write(tmp_path, '[model]\npath = "nets/mine"\n'))
     assert cfg.model.path == str(tmp_path / "nets" / "mine")
