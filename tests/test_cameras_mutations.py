@@ -399,17 +399,17 @@ def test_oak_by_ip_opens_a_poe_device_that_discovery_does_not_list(oak_world, mo
 
 def test_a_poe_oak_that_is_not_there_is_searched_for_no_longer_than_open_timeout_s(oak_world, monkeypatch):
     """depthai searches for a device given by IP for its search time (10 s by default): one
-    attempt of a 0.3 s open_timeout_s took 10 s, and each reconnect of a lost PoE OAK as long.
+    attempt of a 2 s open_timeout_s took 10 s, and each reconnect of a lost PoE OAK as long.
     The search time is the camera's open_timeout_s (the user's DEPTHAI_SEARCH_TIMEOUT wins)."""
     monkeypatch.setenv("DEPTHAI_SEARCH_TIMEOUT", "")  # (so that the one the driver sets is undone after)
     monkeypatch.delenv("DEPTHAI_SEARCH_TIMEOUT")
-    cam = open_camera(oak_cfg(device="192.168.1.44"))
+    cam = open_camera(oak_cfg(device="192.168.1.44", open_timeout_s=2.0))
     try:
         with pytest.raises(DeviceNotAvailable, match="192.168.1.44"):
             cam.open()
     finally:
         cam.close()
-    assert oak_world.searches and max(oak_world.searches) <= 300
+    assert oak_world.searches and max(oak_world.searches) == 2000
 
 
 def test_an_oak_that_is_listed_but_busy_is_not_available_and_retried(oak_world, monkeypatch):

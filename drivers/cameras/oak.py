@@ -25,7 +25,7 @@ fake ``depthai`` module with the v3 shape in ``sys.modules``). The pipeline:
   times are host monotonic ns;
 - a device given by IP (PoE) is opened by ``dai.Device(ip)``, whose search lasts depthai's
   ``DEPTHAI_SEARCH_TIMEOUT``: set (unless the environment has it) to the first camera's
-  ``open_timeout_s`` (at most depthai's own 10 s), so one attempt keeps to its bound;
+  ``open_timeout_s`` (1 to 10 s, depthai's own), so one attempt keeps to its bound;
 - an X_LINK error (or any depthai runtime error, or ``QueueException`` from a
   queue depthai closed) while reading is a device failure: the base class
   closes the pipeline and rebuilds it with back-off.
@@ -105,9 +105,9 @@ class OakCamera(CameraSource):
             if want is not None and _is_ip(want):      # a PoE device by IP: no discovery list
                 # depthai searches for it for its search time, 10 s by default: one attempt of
                 # a 5 s open_timeout_s took 10 s, each reconnect of a lost PoE OAK as long. The
-                # first camera's open_timeout_s (at most depthai's 10 s), unless the user's
-                # environment sets it
-                os.environ.setdefault(SEARCH_TIMEOUT_ENV, str(max(100, round(min(c.open_timeout_s, 10.0) * 1000))))
+                # first camera's open_timeout_s (1 to 10 s: depthai's own), unless the user's
+                # environment sets it (booting and connecting have timeouts of their own)
+                os.environ.setdefault(SEARCH_TIMEOUT_ENV, str(round(min(max(c.open_timeout_s, 1.0), 10.0) * 1000)))
                 self._device = dai.Device(want)
             else:
                 # discovery is quick; dai.Device() itself would search for ~10 s, past open_timeout_s
