@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import logging
 import sys
 import time
 
@@ -437,6 +438,12 @@ def test_a_damaged_stretch_of_a_video_is_stepped_over_not_its_end(tmp_path, capl
         assert cam.at_end and cam.incomplete is None
         assert cam.skipped == 3  # (replay's summary: "v skipped  3 frame(s) that do not decode")
     assert got == [i for i in range(30) if i not in (11, 12, 20)]
+    caplog.clear()  # looping: the damage is said on the first pass, not on every one
+    with open_camera(CameraConfig(name="v", kind="video", path=str(path), realtime=False, loop=True)) as cam:
+        while cam.loops < 3:
+            assert cam.read(1.0) is not None
+    assert sum("the file is damaged there" in r.getMessage() for r in caplog.records
+               if r.levelno >= logging.WARNING) == 2  # (frames 11-12, frame 20)
 
 
 def test_a_variable_rate_video_keeps_its_own_frame_times_however_far_from_its_header_rate(tmp_path, monkeypatch):

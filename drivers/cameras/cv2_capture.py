@@ -206,8 +206,9 @@ class VideoReader:
     Opening raises DeviceNotAvailable (no such file, not decodable); a file of which no
     frame decodes raises DeviceIOError."""
 
-    def __init__(self, path: str | Path, default_fps: float = 30.0, every: int = 1):
+    def __init__(self, path: str | Path, default_fps: float = 30.0, every: int = 1, warn: bool = True):
         self.path = Path(path)
+        self.warn = warn  # False: a damaged stretch is not logged (a looping source's later passes)
         self.capture = open_file(self.path)
         fps = self.capture.get(cv2.CAP_PROP_FPS)
         self.fps = float(fps) if fps and 0 < fps < 1000 else float(default_fps)
@@ -271,7 +272,7 @@ class VideoReader:
             # (by the count of reads: an H.264 decoder may give the frame after the last good one
             # after its failed reads, and lose one after without a failure; the frames' times say)
             which = f"frame {bad[0]} does" if len(bad) == 1 else f"{len(bad)} frames from frame {bad[0]} on do"
-            log.warning("video %s: %s not decode (the file is damaged there); stepped over, reading on",
+            (log.warning if self.warn else log.debug)("video %s: %s not decode (the file is damaged there); stepped over, reading on",
                         self.path, which)
 
     def _to_every(self) -> bool:

@@ -316,7 +316,7 @@ class VideoFileCamera(_TimelineSource):
     def _open_internal(self) -> None:
         if self._reader is not None:
             return
-        reader = cv2_capture.VideoReader(self.cfg.path, default_fps=self.cfg.fps)
+        reader = cv2_capture.VideoReader(self.cfg.path, default_fps=self.cfg.fps, warn=not self.loops)
         try:
             first = reader.read()
         except DeviceIOError as e:
