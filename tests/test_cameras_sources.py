@@ -90,9 +90,11 @@ def test_oak_without_depth_and_unknown_device(oak):
     from mocapd.daemon.errors import DeviceNotAvailable
 
     cam = open_camera(CameraConfig(name="o", kind="oak", device="1844301011B546F500", open_timeout_s=0.1))
-    with pytest.raises(DeviceNotAvailable, match="1844301011B546F500"):
+    with pytest.raises(DeviceNotAvailable, match="1844301011B546F500") as ei:
         cam.open()
     cam.close()
+    # the OAKs that are there, so that a mistyped or another one's MXID is seen at once
+    assert f"available: {oak.mxid} (1.3)" in str(ei.value)
 
 
 # ---------------------------------------------------------------- raster

@@ -111,11 +111,14 @@ class OakCamera(CameraSource):
                 self._device = dai.Device(want)
             else:
                 # discovery is quick; dai.Device() itself would search for ~10 s, past open_timeout_s
-                found = [d for d in dai.Device.getAllAvailableDevices()
-                         if want is None or want in (d.getDeviceId(), d.name)]
+                listed = dai.Device.getAllAvailableDevices()
+                found = [d for d in listed if want is None or want in (d.getDeviceId(), d.name)]
                 if not found:
+                    # (the ones there: a mistyped MXID, or another OAK's, is seen at once)
+                    there = ", ".join(f"{d.getDeviceId()} ({d.name})" for d in listed)
                     raise DeviceNotAvailable(f"oak {want or '(any)'}: no such device available "
-                                             f"(unplugged, or in use by another process)")
+                                             f"(unplugged, or in use by another process)"
+                                             + (f"; available: {there}" if there else ""))
                 self._device = dai.Device(found[0])
         except RuntimeError as e:
             raise DeviceNotAvailable(f"oak {want or '(any)'}: {e}") from e
