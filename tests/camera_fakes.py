@@ -59,12 +59,20 @@ class FakeV4L2World:
         d = self.devices.get(device)
         return d is not None and d.plugged
 
+    def listed(self) -> list[str]:
+        """The fake's ``cv2_capture.list_devices``: the plugged devices' nodes, by-id first."""
+        from mocapd.drivers.cameras.cv2_capture import device_node
+
+        nodes = sorted(str(device_node(k)) for k, d in self.devices.items() if d.plugged)
+        return [n for n in nodes if "/by-id/" in n] + [n for n in nodes if "/by-id/" not in n]
+
     def install(self, monkeypatch) -> FakeV4L2World:
         """Replace the OpenCV seam (``VideoCapture`` and the device-node check)."""
         from mocapd.drivers.cameras import cv2_capture
 
         monkeypatch.setattr(cv2_capture, "VideoCapture", self.capture_class())
         monkeypatch.setattr(cv2_capture, "device_present", self.present)
+        monkeypatch.setattr(cv2_capture, "list_devices", self.listed)
         monkeypatch.delenv("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", raising=False)  # the driver sets it
         return self
 

@@ -140,8 +140,16 @@ def test_never_opening_camera_bounded_wait_clear_error(kind, v4l2_world, oak_wor
 
 def test_missing_by_id_path_names_the_path(v4l2_world):
     cam = open_camera(cfg(device="/dev/v4l/by-id/usb-nothing-video-index0", open_timeout_s=0.1))
-    with pytest.raises(DeviceNotAvailable, match="by-id/usb-nothing.*no such device"):
+    with pytest.raises(DeviceNotAvailable, match="by-id/usb-nothing.*no such device") as ei:
         cam.open()
+    assert "; no video device is present)" in str(ei.value)
+    # the webcams that are there, so that a mistyped path or index is seen at once
+    v4l2_world.add("/dev/v4l/by-id/usb-046d_C920-video-index0")
+    v4l2_world.add("/dev/video2")
+    cam = open_camera(cfg(device=0, open_timeout_s=0.1))
+    with pytest.raises(DeviceNotAvailable, match="/dev/video0") as ei:
+        cam.open()
+    assert "present: /dev/v4l/by-id/usb-046d_C920-video-index0, /dev/video2" in str(ei.value)
 
 
 # ------------------------------------------------------------------ stale frames

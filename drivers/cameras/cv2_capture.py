@@ -107,6 +107,14 @@ def device_present(device: str | int) -> bool:
     return device_node(device).exists()
 
 
+def list_devices() -> list[str]:
+    """The video device nodes present: ``/dev/v4l/by-id/...`` then ``/dev/videoN`` (replaced
+    by tests together with :func:`device_present`)."""
+    by_id = sorted(str(p) for p in Path("/dev/v4l/by-id").glob("*")) if Path("/dev/v4l/by-id").is_dir() else []
+    nodes = sorted((str(p) for p in Path("/dev").glob("video*")), key=_natural_key)
+    return by_id + nodes
+
+
 #: OpenCV's V4L2 read timeout (whole seconds, default 10): how long a read waits in select()
 V4L_SELECT_TIMEOUT_ENV = "OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT"
 
@@ -136,7 +144,12 @@ def open_device(device: str | int, *, width: int, height: int, fps: float, fourc
     what = f"v4l2 {device}"
     if not device_present(device):
         # checked before OpenCV, which would print a warning on every reconnect attempt
-        raise DeviceNotAvailable(f"{what}: no such device ({device_node(device)})")
+        try:
+            there = list_devices()
+        except OSError:
+            there = []
+        present = f"present: {', '.join(there)}" if there else "no video device is present"
+        raise DeviceNotAvailable(f"{what}: no such device ({device_node(device)}; {present})")
     # OpenCV's open/read timeout parameters are FFmpeg's only: the V4L2 backend refuses
     # any open parameter (applyParametersFallback: "invalid or unsupported parameter"), so
     # the capture would never open. Its read timeout is select()'s, from the environment
