@@ -10,6 +10,10 @@ Runs perception (and lifting) on a video file or an image folder and writes
 * ``camera`` (name), ``K`` (3, 3), ``dist`` and ``size_wh`` of the camera model used,
   ``keypoint_names`` (the Halpe-26 order): ``mocapd fit`` takes the file as it is.
 
+One row per frame of the input: a frame (or image) that does not decode is a row of its own,
+missing, where the times of the frames around it leave room for it; a video whose decoding stops before
+the end it announces is said so (a warning and the summary line).
+
 Without ``--camera-calib`` the intrinsics come from ``--hfov`` (degrees).
 """
 
@@ -46,7 +50,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--hfov",
         type=number_arg(float, 1, 179),  # the range the daemon config's hfov_deg allows
         default=None,
-        help=f"horizontal FOV (deg, 1..179; default {DEFAULT_HFOV:g}) when no calibration is given",
+        help=f"horizontal FOV (deg, 1..179; default {DEFAULT_HFOV:g}) when no calibration is given: across the "
+        "frames' width as read (a portrait video's narrow side: a phone's ~70 deg landscape FOV is ~43 there)",
     )
     p.add_argument("--overlay", help="write a video with the skeleton drawn on each frame")
     p.add_argument(
@@ -76,8 +81,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _frames(path: Path, fps: float):
-    """Yield (index, timestamp_ns, image_bgr) from a video or an image folder (images at ``fps``)."""
+def _frames(path: Path, fps: float, report: dict | None = None):
+    """Yield (index, timestamp_ns, image_bgr) from a video or an image folder (images at ``fps``).
+    A frame that does not decode is left out (its index skipped); at a video's end ``report``
+    gets ``"stopped"``: the frame where decoding stopped short of the count the file announces
+    (else None)."""
     import cv2
 
     from mocapd.drivers.cameras.cv2_capture import VideoReader, list_images
@@ -90,7 +98,23 @@ def _frames(path: Path, fps: float):
                 continue
             yield i, int(round(i * 1e9 / fps)), img
         return
-    yield from VideoReader(path, default_fps=fps)
+    with VideoReader(path, default_fps=fps) as r:
+        while (row := r.read()) is not None:
+            yield row
+        if report is not None:  # (one frame short is tolerated: the count may be an estimate)
+            n = r.frame_count
+            report["stopped"] = (r.index, n) if n is not None and r.index < n - 1 else None
+
+
+def _ranges(idx: list[int]) -> str:
+    """``[11, 12, 20]`` -> ``"11-12, 20"``."""
+    out, start = [], None
+    for k, i in enumerate(idx):
+        start = i if start is None else start
+        if k + 1 == len(idx) or idx[k + 1] != i + 1:
+            out.append(str(i) if i == start else f"{start}-{i}")
+            start = None
+    return ", ".join(out)
 
 
 def video_fps(path: Path, default: float) -> float:
@@ -273,53 +297,92 @@ def main(args) -> int:
         k: [] for k in ("kp2d", "conf", "kp3d", "timestamps_ns", "found", "presence", "rel_depth")
     }
     fps = video_fps(src, args.fps)
-    for i, ts, img in _frames(src, args.fps):
-        if args.max_frames and i >= args.max_frames:
-            break
-        h, w = img.shape[:2]
-        if cam is None:
-            cam = _camera_model(args, name, (w, h))
-        elif (w, h) != tuple(cam.size_wh):
-            # one K and one size per file; a frame of another size would be lifted with the
-            # first frame's K (its depth wrong by the size ratio) and dropped by the overlay
-            log.error("%s: frame %d is %dx%d, the frames before it %dx%d: one input must keep "
-                      "one image size", src, i, w, h, *cam.size_wh)  # fmt: skip
-            if writer is not None:
-                writer.release()
-            return 2
-        kp = det.process(Frame(name, img, ts, i, camera_model=cam))
-        rows["timestamps_ns"].append(ts)
-        if kp is None:
-            rows["kp2d"].append(np.full((N_KP, 2), np.nan))
-            rows["conf"].append(np.zeros(N_KP))
-            rows["kp3d"].append(np.full((N_KP, 3), np.nan))
-            rows["found"].append(False)
-            rows["presence"].append(0.0)
-            rows["rel_depth"].append(np.full(N_KP, np.nan))
-        else:
-            k3 = lift(kp, cam, scale_m=args.stature, depth_unit=det.depth_unit)
-            # a keypoint the lifting could not place is missing (conf 0), as `mocapd fit` reads
-            # it; a missing keypoint is NaN everywhere (the model's head top and small toes,
-            # which it does not give, were (0, 0) px and the pelvis' 3D position)
-            conf = np.where(np.isfinite(k3.xyz_m).all(-1), kp.conf, 0.0)
-            miss = conf <= 0
-            rows["kp2d"].append(np.where(miss[:, None], np.nan, kp.uv_px))
-            rows["conf"].append(conf)
-            rows["kp3d"].append(np.where(miss[:, None], np.nan, k3.xyz_m))
-            rows["found"].append(bool((kp.conf > 0).any()))  # (a region without one keypoint is no person)
-            rows["presence"].append(kp.presence)
-            rows["rel_depth"].append(np.where(miss, np.nan, kp.rel_depth))
-        if overlay is not None:
-            if writer is None:
-                writer = cv2.VideoWriter(
-                    str(overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
+
+    def missing_row(t_ns: int) -> None:
+        rows["timestamps_ns"].append(t_ns)
+        rows["kp2d"].append(np.full((N_KP, 2), np.nan))
+        rows["conf"].append(np.zeros(N_KP))
+        rows["kp3d"].append(np.full((N_KP, 3), np.nan))
+        rows["found"].append(False)
+        rows["presence"].append(0.0)
+        rows["rel_depth"].append(np.full(N_KP, np.nan))
+
+    report: dict = {}
+    undecoded: list[int] = []  # the rows of frames that did not decode (missing)
+    last: tuple[int, float] = (-1, -1e9 / fps)  # (reader's index, time) of the frame before: one before frame 0
+    lost = 0  # reads that failed whose frames have no row yet
+    from mocapd.daemon.cli_record import _Stop
+
+    # Ctrl-C or SIGTERM: the frames processed are written (a KeyboardInterrupt lost the run's
+    # work, no npz); a second Ctrl-C exits at once
+    stopped = None
+    frames = _frames(src, args.fps, report)
+    with _Stop("writing the keypoints of the frames processed", log) as stop:
+        for i, ts, img in frames:
+            if args.max_frames and i >= args.max_frames:
+                break
+            # one row per frame of the input: the frames that did not decode are rows of their
+            # own, missing, where the times of the frames that did leave room for them, at most
+            # as many as reads failed (they were left out, and the rows after them no longer the
+            # input's frames). An H.264 decoder's first frame after a damaged stretch may be the
+            # one after the last good frame (its delay), and a frame after it lost without a
+            # failed read: the times place them, not the count of reads
+            lost += i - last[0] - 1
+            gap = min(lost, max(0, round((ts - last[1]) * fps / 1e9) - 1))
+            for k in range(1, gap + 1):
+                undecoded.append(len(rows["timestamps_ns"]))
+                missing_row(int(round(last[1] + (ts - last[1]) * k / (gap + 1))))
+            lost -= gap
+            last = (i, ts)
+            h, w = img.shape[:2]
+            if cam is None:
+                cam = _camera_model(args, name, (w, h))
+            elif (w, h) != tuple(cam.size_wh):
+                # one K and one size per file; a frame of another size would be lifted with the
+                # first frame's K (its depth wrong by the size ratio) and dropped by the overlay
+                from mocapd.drivers.cameras.cv2_capture import list_images
+
+                what = f"image {list_images(src)[i].name}" if src.is_dir() else f"frame {i}"
+                log.error("%s: %s is %dx%d, the frames before it %dx%d: one input must keep one image size "
+                          "(resize the images to one size, or give each size's images a folder of its own)",
+                          src, what, w, h, *cam.size_wh)  # fmt: skip
+                if writer is not None:
+                    writer.release()
+                return 2
+            kp = det.process(Frame(name, img, ts, i, camera_model=cam))
+            if kp is None:
+                missing_row(ts)
+            else:
+                rows["timestamps_ns"].append(ts)
+                k3 = lift(kp, cam, scale_m=args.stature, depth_unit=det.depth_unit)
+                # a keypoint the lifting could not place is missing (conf 0), as `mocapd fit` reads
+                # it; a missing keypoint is NaN everywhere (the model's head top and small toes,
+                # which it does not give, were (0, 0) px and the pelvis' 3D position)
+                conf = np.where(np.isfinite(k3.xyz_m).all(-1), kp.conf, 0.0)
+                miss = conf <= 0
+                rows["kp2d"].append(np.where(miss[:, None], np.nan, kp.uv_px))
+                rows["conf"].append(conf)
+                rows["kp3d"].append(np.where(miss[:, None], np.nan, k3.xyz_m))
+                rows["found"].append(bool((kp.conf > 0).any()))  # (a region without one keypoint is no person)
+                rows["presence"].append(kp.presence)
+                rows["rel_depth"].append(np.where(miss, np.nan, kp.rel_depth))
+            if overlay is not None:
+                if writer is None:
+                    writer = cv2.VideoWriter(
+                        str(overlay), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h)
+                    )
+                    if not writer.isOpened():
+                        log.error("cannot write overlay video %s", overlay)
+                        return 2
+                for _ in range(gap):  # a frame that did not decode: black, so frame k is still row k
+                    writer.write(np.zeros_like(img))
+                writer.write(
+                    draw_skeleton(img, rows["kp2d"][-1], rows["conf"][-1]) if rows["found"][-1] else img
                 )
-                if not writer.isOpened():
-                    log.error("cannot write overlay video %s", overlay)
-                    return 2
-            writer.write(
-                draw_skeleton(img, rows["kp2d"][-1], rows["conf"][-1]) if rows["found"][-1] else img
-            )
+            if stop.event.is_set():
+                stopped = (stop.signame, i)
+                break
+    frames.close()  # (the video closed now, where a loop stopped early)
     if writer is not None:
         writer.release()
     T = len(rows["timestamps_ns"])
@@ -329,6 +392,14 @@ def main(args) -> int:
         videos = sorted(p.name for p in src.iterdir() if p.suffix.lower() in VIDEO_SUFFIXES) if src.is_dir() else []
         hint = f": a folder of videos ({', '.join(videos)}), not of images; give one video file as the input" \
             if videos else ""
+        if src.is_dir() and not videos:
+            from mocapd.drivers.cameras.cv2_capture import IMAGE_SUFFIXES, list_images
+
+            others = [p for p in src.iterdir() if p.is_file()] if not list_images(src) else []
+            if others:  # (a phone's photos are HEIC, which OpenCV does not read)
+                kinds = sorted({p.suffix or "no suffix" for p in others})
+                hint = (f": no images of the kinds read ({', '.join(IMAGE_SUFFIXES)}), {len(others)} other "
+                        f"files ({', '.join(kinds[:8])}); convert the images to one of those")
         log.error("no frames read from %s%s", src, hint)
         return 2
     arrays = dict(
@@ -359,7 +430,17 @@ def main(args) -> int:
 
         raise MocapError(f"--out {out}: cannot write it ({e.strerror or e})") from e
     found = int(np.sum(rows["found"]))
+    which = f"frame{'s' if len(undecoded) > 1 else ''} {_ranges(undecoded)}"
+    bad = f", {len(undecoded)} did not decode ({which}: missing)" if undecoded else ""
+    cut = report.get("stopped")
+    if cut is not None and not (args.max_frames and T >= args.max_frames):
+        log.warning("%s: decoding stopped after %d of the %d frames the file announces (it is cut off or "
+                    "corrupt from frame %d on): the keypoints end there", src, *cut, cut[0])
+        bad += f", decoding stopped at frame {cut[0]} of {cut[1]}"
+    if stopped is not None:
+        bad += f", stopped ({stopped[0]}) after frame {stopped[1]}"
     print(
-        f"{src}: {T} frames, person in {found} ({100.0 * found / T:.1f} %), detector runs {det.detections}; wrote {out}"
+        f"{src}: {T} frames, person in {found} ({100.0 * found / T:.1f} %){bad}, detector runs {det.detections}; "
+        f"wrote {out}"
     )
     return 0

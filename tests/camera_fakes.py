@@ -15,8 +15,10 @@ import types
 import cv2
 import numpy as np
 
-
 # --------------------------------------------------------------------------- V4L2
+_MODE_PROPS = (cv2.CAP_PROP_FRAME_WIDTH, cv2.CAP_PROP_FRAME_HEIGHT, cv2.CAP_PROP_FPS)
+
+
 class FakeV4L2Device:
     """One webcam: frames at ``fps`` with a moving bar; kernel timestamps in ms."""
 
@@ -30,6 +32,10 @@ class FakeV4L2Device:
         self.handles = 0         # captures open on the device now (a reconnect needs it free)
         self.last = None         # (image, kernel time ms) of the newest buffer
         self.timestamps = True   # False: CAP_PROP_POS_MSEC stays 0 (a driver without buffer times)
+        #: the (width, height, fps) modes the device has (None: any asked for): asked for one it
+        #: lacks, it keeps its current size, or takes the rate of the size it has (as a UVC driver
+        #: picks the nearest it has; OpenCV's set() still returns True), and get() says which
+        self.modes: list | None = None
 
     def unplug(self):
         self.plugged = False
@@ -53,12 +59,20 @@ class FakeV4L2World:
         d = self.devices.get(device)
         return d is not None and d.plugged
 
+    def listed(self) -> list[str]:
+        """The fake's ``cv2_capture.list_devices``: the plugged devices' nodes, by-id first."""
+        from mocapd.drivers.cameras.cv2_capture import device_node
+
+        nodes = sorted(str(device_node(k)) for k, d in self.devices.items() if d.plugged)
+        return [n for n in nodes if "/by-id/" in n] + [n for n in nodes if "/by-id/" not in n]
+
     def install(self, monkeypatch) -> FakeV4L2World:
         """Replace the OpenCV seam (``VideoCapture`` and the device-node check)."""
         from mocapd.drivers.cameras import cv2_capture
 
         monkeypatch.setattr(cv2_capture, "VideoCapture", self.capture_class())
         monkeypatch.setattr(cv2_capture, "device_present", self.present)
+        monkeypatch.setattr(cv2_capture, "list_devices", self.listed)
         monkeypatch.delenv("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", raising=False)  # the driver sets it
         return self
 
@@ -90,12 +104,22 @@ class FakeV4L2World:
 
             def set(self, prop, value):
                 self.props[prop] = value
+                d = self._dev
+                if d is not None and d.modes and prop in _MODE_PROPS:
+                    w = self.props.get(cv2.CAP_PROP_FRAME_WIDTH, d.width)
+                    h = self.props.get(cv2.CAP_PROP_FRAME_HEIGHT, d.height)
+                    sized = [m for m in d.modes if m[:2] == (w, h)] or [m for m in d.modes if m[:2] == (d.width, d.height)]
+                    fps = self.props.get(cv2.CAP_PROP_FPS, d.fps)
+                    d.width, d.height, d.fps = next((m for m in sized if m[2] == fps), sized[0] if sized else d.modes[0])
                 return True
 
             def get(self, prop):
+                d = self._dev
                 if prop == cv2.CAP_PROP_POS_MSEC:
-                    d = self._dev
                     return d.last[1] if d is not None and d.last and d.timestamps else 0.0
+                if d is not None and d.modes and prop in _MODE_PROPS:
+                    return float({cv2.CAP_PROP_FRAME_WIDTH: d.width, cv2.CAP_PROP_FRAME_HEIGHT: d.height,
+                                  cv2.CAP_PROP_FPS: d.fps}[prop])
                 return float(self.props.get(prop, 0.0))
 
             def read(self):
@@ -147,6 +171,8 @@ class FakeOakWorld:
         self.loss_error = "xlink"      # what reading a lost device raises: "xlink" or "queue_closed"
         self.platform = "RVC2"         # "RVC4" (OAK4): no alignment on StereoDepth, an ImageAlign node
         self.lens = "Perspective"      # the calibrated lens model of CAM_A ("Fisheye": 4 coefficients)
+        self.search_ms: float | None = None  # depthai's search time for a named device, once read
+        self.searches: list[float] = []      # the search time of each Device(name) that found none
 
     def unplug(self):
         self.plugged = False
@@ -252,10 +278,17 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
     class Device:
         def __init__(self, *args):
             time.sleep(0.01)
+            if args and isinstance(args[0], str) and (not world.plugged or args[0] not in (world.mxid, "")):
+                # depthai searches for a device it is given by name (an IP: no discovery list)
+                # for its search time, DEPTHAI_SEARCH_TIMEOUT ms (read once, at its first
+                # search), default 10 s; recorded, and slept a hundredth of
+                if world.search_ms is None:
+                    world.search_ms = float(os.environ.get("DEPTHAI_SEARCH_TIMEOUT", "10000"))
+                world.searches.append(world.search_ms)
+                time.sleep(world.search_ms / 1e5)
+                raise RuntimeError("Cannot find any device with given deviceInfo")
             if not world.plugged:
                 raise RuntimeError("No available devices")
-            if args and isinstance(args[0], str) and args[0] not in (world.mxid, ""):
-                raise RuntimeError(f"Cannot find device with id {args[0]}")
             if args and isinstance(args[0], DeviceInfo) and args[0].deviceId != world.mxid:
                 raise RuntimeError(f"Cannot find device with id {args[0].deviceId}")
             self._closed = False
@@ -544,3 +577,78 @@ def cut_mp4(path):
     write_video(path, (np.full((48, 64, 3), 8 * i, np.uint8) for i in range(30)), 30.0, "mp4v")
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     return path
+
+
+def video_with_damaged_frames(path, n: int, bad: tuple[int, ...], fps: float = 30.0):
+    """An MJPG AVI of ``n`` flat frames (frame i of grey level 6 i) whose frames ``bad`` are
+    zeroed in the file (their JPEG data gone: they do not decode, the frames after them do),
+    as a damaged stretch of a phone's video; skips the test when OpenCV cannot write MJPG. -> path"""
+    write_video(path, (np.full((48, 64, 3), 6 * i, np.uint8) for i in range(n)), fps)
+    data = bytearray(path.read_bytes())
+    at, k = data.index(b"movi") + 4, 0
+    while at + 8 <= len(data) and k < n:
+        tag, size = bytes(data[at:at + 4]), int.from_bytes(data[at + 4:at + 8], "little")
+        if tag == b"00dc":
+            if k in bad:
+                data[at + 8:at + 8 + size] = bytes(size)
+            k += 1
+        at += 8 + size + (size & 1)
+    path.write_bytes(bytes(data))
+    return path
+
+
+class FakeVideoFile:
+    """``cv2.VideoCapture`` of a video file whose reads give frames at ``pts_ms`` (the
+    container's frame times, as ``CAP_PROP_POS_MSEC`` gives them after each read; None: that
+    read fails, as in a damaged stretch) and whose header says ``fps`` and ``frame_count``
+    (default: one per read); the frame of read i is 8x8 of grey level i % 256. Install with
+    :meth:`install` (opens of any other path go to OpenCV)."""
+
+    def __init__(self, path, pts_ms, fps: float, frame_count: int | None = None):
+        self.path, self.pts_ms, self.fps = str(path), list(pts_ms), float(fps)
+        self.frame_count = len(self.pts_ms) if frame_count is None else frame_count
+
+    def install(self, monkeypatch) -> FakeVideoFile:
+        from mocapd.drivers.cameras import cv2_capture
+
+        fake, real = self, cv2_capture.VideoCapture
+
+        def capture(src, *a):
+            return fake._Capture(fake) if str(src) == fake.path else real(src, *a)
+
+        monkeypatch.setattr(cv2_capture, "VideoCapture", capture)
+        return self
+
+    class _Capture:
+        def __init__(self, f):
+            self.f, self.i, self.cur = f, 0, None
+
+        def isOpened(self):
+            return True
+
+        def grab(self):
+            if self.i >= len(self.f.pts_ms):
+                return False
+            self.cur, self.i = self.i, self.i + 1
+            if self.f.pts_ms[self.cur] is None:
+                self.cur = None
+                return False
+            return True
+
+        def retrieve(self):
+            return (True, np.full((8, 8, 3), self.cur % 256, np.uint8)) if self.cur is not None else (False, None)
+
+        def read(self):
+            return self.retrieve() if self.grab() else (False, None)
+
+        def get(self, prop):
+            if prop == cv2.CAP_PROP_POS_MSEC:
+                return self.f.pts_ms[self.cur] if self.cur is not None else 0.0
+            if prop == cv2.CAP_PROP_FPS:
+                return self.f.fps
+            if prop == cv2.CAP_PROP_FRAME_COUNT:
+                return float(self.f.frame_count)
+            return 0.0
+
+        def release(self):
+            pass

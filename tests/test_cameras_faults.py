@@ -140,8 +140,16 @@ def test_never_opening_camera_bounded_wait_clear_error(kind, v4l2_world, oak_wor
 
 def test_missing_by_id_path_names_the_path(v4l2_world):
     cam = open_camera(cfg(device="/dev/v4l/by-id/usb-nothing-video-index0", open_timeout_s=0.1))
-    with pytest.raises(DeviceNotAvailable, match="by-id/usb-nothing.*no such device"):
+    with pytest.raises(DeviceNotAvailable, match="by-id/usb-nothing.*no such device") as ei:
         cam.open()
+    assert "; no video device is present)" in str(ei.value)
+    # the webcams that are there, so that a mistyped path or index is seen at once
+    v4l2_world.add("/dev/v4l/by-id/usb-046d_C920-video-index0")
+    v4l2_world.add("/dev/video2")
+    cam = open_camera(cfg(device=0, open_timeout_s=0.1))
+    with pytest.raises(DeviceNotAvailable, match="/dev/video0") as ei:
+        cam.open()
+    assert "present: /dev/v4l/by-id/usb-046d_C920-video-index0, /dev/video2" in str(ei.value)
 
 
 # ------------------------------------------------------------------ stale frames
@@ -210,6 +218,29 @@ def test_v4l2_applies_format_size_rate_and_one_frame_buffer(v4l2_world):
     assert p[cv2.CAP_PROP_FOURCC] == cv2.VideoWriter_fourcc(*"MJPG")
     assert (p[cv2.CAP_PROP_FRAME_WIDTH], p[cv2.CAP_PROP_FRAME_HEIGHT], p[cv2.CAP_PROP_FPS]) == (800, 600, 25)
     assert p[cv2.CAP_PROP_BUFFERSIZE] == 1
+
+
+def test_a_webcam_mode_the_device_lacks_is_said_with_the_mode_it_gives(v4l2_world, caplog):
+    """Asked for 1920x1080 at 60 fps, a webcam that has 640x480 at 30 and 1280x720 at 30 gives
+    640x480 at 30 (OpenCV's set() returns True all the same): a warning at open names both
+    modes and the keys, once (not at each reconnect); the frames are the device's. It was
+    silent: the configured rate set the rig's sync window and the calibration's size was
+    taken for the frames'."""
+    dev = v4l2_world.add(0, width=640, height=480, fps=30.0)
+    dev.modes = [(640, 480, 30.0), (1280, 720, 30.0)]
+    with open_camera(cfg(width=1920, height=1080, fps=60)) as cam:
+        f = cam.read(1.0)
+        assert f is not None and f.image_bgr.shape[:2] == (480, 640)
+        dev.unplug()
+        dev.replug()
+        read_frames(cam, 3)
+        assert cam.stats.reconnects >= 1
+    (w,) = warnings_of(caplog, "asked for 1920x1080 at 60 fps")
+    assert "the device gives 640x480 at 30 fps" in w.getMessage() and "width, height and fps" in w.getMessage()
+    caplog.clear()
+    with open_camera(cfg(width=1280, height=720, fps=30)) as cam:  # a mode it has: no word
+        assert cam.read(1.0).image_bgr.shape[:2] == (720, 1280)
+    assert not warnings_of(caplog, "asked for")
 
 
 def test_kernel_timestamp_conversion_and_backoff():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import logging
 import sys
 import time
 
@@ -14,7 +15,13 @@ from mocapd.daemon.errors import DeviceIOError
 from mocapd.drivers.cameras import open_camera
 from mocapd.drivers.cameras.raster import rasterize, winding_sign
 from mocapd.drivers.cameras.synthetic import motion
-from tests.camera_fakes import FakeOakWorld, cut_mp4, make_fake_depthai, noisy_video
+from tests.camera_fakes import (
+    FakeOakWorld,
+    cut_mp4,
+    make_fake_depthai,
+    noisy_video,
+    video_with_damaged_frames,
+)
 
 
 # ---------------------------------------------------------------------- OAK
@@ -83,9 +90,11 @@ def test_oak_without_depth_and_unknown_device(oak):
     from mocapd.daemon.errors import DeviceNotAvailable
 
     cam = open_camera(CameraConfig(name="o", kind="oak", device="1844301011B546F500", open_timeout_s=0.1))
-    with pytest.raises(DeviceNotAvailable, match="1844301011B546F500"):
+    with pytest.raises(DeviceNotAvailable, match="1844301011B546F500") as ei:
         cam.open()
     cam.close()
+    # the OAKs that are there, so that a mistyped or another one's MXID is seen at once
+    assert f"available: {oak.mxid} (1.3)" in str(ei.value)
 
 
 # ---------------------------------------------------------------- raster
@@ -405,6 +414,58 @@ def test_video_cut_short_plays_what_decodes_and_says_where_it_stopped(tmp_path, 
     n, note = got["cut"]
     assert 5 < n < 40 and f"after {n} of 40 frames" in note and "cut.avi" in note
     assert sum("decoding stopped" in r.getMessage() for r in caplog.records) == 1
+
+
+@pytest.mark.parametrize("every", [1, 2])
+def test_a_damaged_stretch_of_a_video_is_stepped_over_not_its_end(tmp_path, caplog, every):
+    """Frames 11, 12 and 20 of 30 do not decode (a damaged stretch of a phone's video): the
+    reader steps over them and goes on to the frames after, each at its own index and time
+    (the first failed read was taken for the end: 11 of 30 frames, the rest lost without a
+    word), says which did not decode, and the file camera plays the rest too."""
+    from mocapd.drivers.cameras.cv2_capture import VideoReader
+
+    path = video_with_damaged_frames(tmp_path / "v.avi", 30, (11, 12, 20))
+    with VideoReader(path, every=every) as r:
+        rows = list(r)
+        assert r.undecodable == [i for i in (11, 12, 20) if i % every == 0]
+    good = [i for i in range(0, 30, every) if i not in (11, 12, 20)]
+    assert [i for i, _, _ in rows] == good
+    assert [t for _, t, _ in rows] == [round(i * 1e9 / 30) for i in good]
+    assert all(abs(int(img.mean()) - 6 * i) <= 3 for i, _, img in rows)
+    assert any("not decode (the file is damaged there)" in r.getMessage() and "v.avi" in r.getMessage() for r in caplog.records)
+    with open_camera(CameraConfig(name="v", kind="video", path=str(path), realtime=False)) as cam:
+        got = []
+        while (f := cam.read(1.0)) is not None:
+            got.append(f.meta["index"])
+        assert cam.at_end and cam.incomplete is None
+        assert cam.skipped == 3  # (replay's summary: "v skipped  3 frame(s) that do not decode")
+    assert got == [i for i in range(30) if i not in (11, 12, 20)]
+    caplog.clear()  # looping: the damage is said on the first pass, not on every one
+    with open_camera(CameraConfig(name="v", kind="video", path=str(path), realtime=False, loop=True)) as cam:
+        while cam.loops < 3:
+            assert cam.read(1.0) is not None
+    assert sum("the file is damaged there" in r.getMessage() for r in caplog.records
+               if r.levelno >= logging.WARNING) == 2  # (frames 11-12, frame 20)
+
+
+def test_a_variable_rate_video_keeps_its_own_frame_times_however_far_from_its_header_rate(tmp_path, monkeypatch):
+    """A long phone video in low light: 3000 frames at 24 fps, then 3000 at 30, the header says
+    30. From frame 1200 on the container's times ran more than 10 s ahead of index / 30, and
+    were replaced by index / 30 until the end (frame 3000, at 125 s, said 100 s); a time that
+    jumps far ahead of the one before it (a corrupt pts) is still not taken."""
+    from mocapd.drivers.cameras.cv2_capture import VideoReader
+    from tests.camera_fakes import FakeVideoFile
+
+    path = tmp_path / "phone.mp4"
+    path.write_bytes(b"\0" * 64)
+    pts = [i * 1000 / 24 for i in range(3000)] + [125_000 + i * 1000 / 30 for i in range(3000)]
+    FakeVideoFile(path, pts, 30.0).install(monkeypatch)
+    got = [t for _, t, _ in VideoReader(path)]
+    assert np.abs(np.array(got) - np.round(np.array(pts) * 1e6)).max() <= 1
+    bad = pts[:10] + [10 * 1000 / 24 + 3.6e6] + [(10 + k) * 1000 / 24 for k in range(1, 10)]  # an hour on
+    FakeVideoFile(path, bad, 24.0).install(monkeypatch)
+    got = [t for _, t, _ in VideoReader(path)]
+    assert got[10] < got[11] == round(bad[11] * 1e6) and got[10] < 1e9
 
 
 def test_image_folders_read_numbers_by_value(tmp_path):

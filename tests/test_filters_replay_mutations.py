@@ -275,6 +275,113 @@ def test_keypoints_max_frames_stops_after_exactly_that_many_and_images_get_fps_t
     assert z["kp2d"].shape == (3, N_KP, 2) and not z["found"].any()
 
 
+class _SeenDetector(_NobodyDetector):
+    """Finds nobody, and keeps the grey level of each frame it is given."""
+
+    seen: list = []
+
+    def process(self, frame):
+        type(self).seen.append(int(frame.image_bgr.mean()))
+        return None
+
+
+def test_keypoints_of_a_damaged_video_keep_one_row_per_frame_and_mark_the_undecodable_missing(
+        tmp_path, monkeypatch, capsys):
+    """Frames 11, 12 and 20 of a 30-frame video do not decode: the rows are still the video's
+    30 frames at their times, those three missing (found false, NaN), the frames after them
+    perceived, and the summary says so (the first one was taken for the end: 11 rows, exit 0,
+    without a word of the 19 frames lost)."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+    from tests.camera_fakes import video_with_damaged_frames
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _SeenDetector)
+    _SeenDetector.seen = []
+    video = video_with_damaged_frames(tmp_path / "v.avi", 30, (11, 12, 20))
+    out = tmp_path / "k.npz"
+    assert main(["keypoints", str(video), "--out", str(out), "--overlay", str(tmp_path / "o.avi")]) == 0
+    z = np.load(out)
+    assert np.abs(z["timestamps_ns"] - np.round(np.arange(30) * 1e9 / 30)).max() <= 1  # (interpolated: 1 ns)
+    assert z["kp2d"].shape == (30, N_KP, 2) and np.isnan(z["kp2d"]).all() and not z["found"].any()
+    assert len(_SeenDetector.seen) == 27 and abs(_SeenDetector.seen[-1] - 6 * 29) <= 3
+    assert "3 did not decode (frames 11-12, 20: missing)" in capsys.readouterr().out
+    import cv2  # the overlay keeps frame k = row k: the undecodable frames black
+
+    cap = cv2.VideoCapture(str(tmp_path / "o.avi"))
+    means = []
+    while (r := cap.read())[0]:
+        means.append(int(r[1].mean()))
+    cap.release()
+    assert len(means) == 30 and [k for k, m in enumerate(means) if m == 0] == [0, 11, 12, 20]
+
+
+def test_keypoints_of_a_damaged_h264_stretch_put_the_missing_rows_where_the_frames_are_missing(
+        tmp_path, monkeypatch, capsys):
+    """An H.264 decoder after a damaged stretch (as OpenCV reads the Pose2Sim demo with 20 kB
+    zeroed): 4 reads fail, the next gives frame 36 (the decoder's delay, not a frame lost),
+    then 40, 41, 42, 43, 45, ...: frames 37-39 and 44 are lost, the last without a failed read.
+    The missing rows go where the frames' times leave them (at most as many as reads failed):
+    rows 37-39 and 44, each row at its frame's time (four missing rows were put between frames
+    35 and 36, within one frame period, and every row after was four frames off)."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+    from tests.camera_fakes import FakeVideoFile
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _NobodyDetector)
+    t = [k * 1000 / 60 for k in range(100)]
+    reads = t[:36] + [None] * 4 + t[36:37] + t[40:44] + t[45:]
+    video = tmp_path / "phone.mp4"
+    video.write_bytes(b"\0" * 64)
+    FakeVideoFile(video, reads, 60.0, frame_count=100).install(monkeypatch)
+    out = tmp_path / "k.npz"
+    assert main(["keypoints", str(video), "--out", str(out)]) == 0
+    z = np.load(out)
+    assert np.abs(z["timestamps_ns"] - np.round(np.array(t) * 1e6)).max() <= 1
+    assert "4 did not decode (frames 37-39, 44: missing)" in capsys.readouterr().out
+
+
+def test_keypoints_of_a_video_cut_short_say_where_decoding_stopped(tmp_path, monkeypatch, capsys, caplog):
+    """A 40-frame video cut in half: the rows end where decoding stopped, and the warning and
+    the summary say so (it was exit 0 with "19 frames", as if that were the whole video)."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+    from tests.camera_fakes import noisy_video
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _NobodyDetector)
+    whole = noisy_video(tmp_path / "whole.avi", 40).read_bytes()
+    (tmp_path / "cut.avi").write_bytes(whole[: len(whole) // 2])
+    assert main(["keypoints", str(tmp_path / "cut.avi"), "--out", str(tmp_path / "k.npz")]) == 0
+    n = len(np.load(tmp_path / "k.npz")["timestamps_ns"])
+    assert 5 < n < 40 and f"decoding stopped at frame {n} of 40" in capsys.readouterr().out
+    assert any(f"decoding stopped after {n} of the 40 frames" in r.getMessage() for r in caplog.records)
+
+
+class _InterruptedDetector(_NobodyDetector):
+    """Finds nobody; at its fourth frame the user presses Ctrl-C (a SIGINT to the process)."""
+
+    def process(self, frame):
+        import os
+        import signal
+
+        if frame.seq == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+
+
+def test_keypoints_interrupted_write_the_frames_processed(tmp_path, monkeypatch, capsys):
+    """Ctrl-C (or SIGTERM) part way through a long video: the frames processed are written and
+    the summary says it was stopped (it was a KeyboardInterrupt: exit 130, no npz, the run's
+    work lost), as replay does."""
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _InterruptedDetector)
+    out = tmp_path / "k.npz"
+    assert main(["keypoints", str(_images(tmp_path, 8)), "--out", str(out)]) == 0
+    assert len(np.load(out)["timestamps_ns"]) == 4
+    assert "stopped (SIGINT) after frame 3" in capsys.readouterr().out
+
+
 # ------------------------------------------------------------------ replay summary
 def _row(seq: int, t_ms: int):
     from mocapd.daemon.pipeline import FrameResult
@@ -469,7 +576,7 @@ def test_keypoints_refuses_an_input_whose_frames_change_size(tmp_path, monkeypat
     cv2.imwrite(str(d / "f02.png"), np.zeros((24, 32, 3), np.uint8))
     out = tmp_path / "k.npz"
     assert main(["keypoints", str(d), "--out", str(out)]) == 2
-    assert "frame 2 is 32x24, the frames before it 64x48" in capfd.readouterr().err
+    assert "image f02.png is 32x24, the frames before it 64x48" in capfd.readouterr().err
     assert not out.exists()
 
 

@@ -18,7 +18,8 @@ ahead after each wrap.
 A file that is missing or does not decode (not a video, cut off before its index, no
 frame decodes) fails ``open()`` at once with DeviceNotAvailable (``retry_open`` is
 false: a file does not come back like an unplugged camera). A video that decodes only
-in part plays what decodes; at its end ``incomplete`` says where it stopped (fewer
+in part plays what decodes: a damaged stretch is stepped over (a warning names its frames)
+and the frames after it play; at its end ``incomplete`` says where it stopped (fewer
 frames than the container announces) and a warning is logged once.
 """
 
@@ -309,11 +310,13 @@ class VideoFileCamera(_TimelineSource):
         self._first: tuple[int, int, np.ndarray] | None = None
         self._fps = cfg.fps
         self.frame_count: int | None = None
+        #: frames of the file that do not decode, stepped over (its first pass; replay's summary)
+        self.skipped = 0
 
     def _open_internal(self) -> None:
         if self._reader is not None:
             return
-        reader = cv2_capture.VideoReader(self.cfg.path, default_fps=self.cfg.fps)
+        reader = cv2_capture.VideoReader(self.cfg.path, default_fps=self.cfg.fps, warn=not self.loops)
         try:
             first = reader.read()
         except DeviceIOError as e:
@@ -348,6 +351,8 @@ class VideoFileCamera(_TimelineSource):
             except DeviceIOError as e:
                 raise DeviceIOError(f"camera {self.name}: {e}") from e
             r = None if img is None else (*g, img)
+        if not self.loops:
+            self.skipped = len(self._reader.undecodable)
         if r is None:
             self._check_complete()
             raise EndOfStream()
