@@ -73,7 +73,11 @@ class FakeV4L2World:
         monkeypatch.setattr(cv2_capture, "VideoCapture", self.capture_class())
         monkeypatch.setattr(cv2_capture, "device_present", self.present)
         monkeypatch.setattr(cv2_capture, "list_devices", self.listed)
-        monkeypatch.delenv("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", raising=False)  # the driver sets it
+        # the driver sets it (setdefault): set, then deleted, so monkeypatch removes it again at
+        # the test's end (a delenv of an unset variable records nothing, and the driver's value
+        # leaked into later tests)
+        monkeypatch.setenv("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", "")
+        monkeypatch.delenv("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT")
         return self
 
     def capture_class(self):
