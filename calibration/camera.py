@@ -21,6 +21,11 @@ def _ro(a, shape, name):
     return a
 
 
+# an uncalibrated camera's field of view across its image's long side (degrees): a typical
+# webcam or phone camera (config `hfov_deg` / `keypoints --hfov` unset)
+DEFAULT_LONG_SIDE_FOV_DEG = 70.0
+
+
 @dataclass(frozen=True, slots=True)
 class CameraModel:
     """name; K (3, 3) pixels; dist (N,) OpenCV coefficients; R (3, 3) and t (3,)
@@ -45,10 +50,16 @@ class CameraModel:
 
     # -- construction -------------------------------------------------------
     @classmethod
-    def from_fov(cls, name: str, size_wh: tuple[int, int], hfov_deg: float) -> CameraModel:
-        """An uncalibrated pinhole camera from a horizontal field of view (0 < hfov < 180 degrees;
-        ValueError otherwise, or for a non-positive size)."""
+    def from_fov(cls, name: str, size_wh: tuple[int, int], hfov_deg: float | None = None) -> CameraModel:
+        """An uncalibrated pinhole camera from a horizontal field of view (0 < hfov < 180 degrees
+        across the image's width; ValueError otherwise, or for a non-positive size). ``None``:
+        ``DEFAULT_LONG_SIDE_FOV_DEG`` across the image's long side (a webcam's or a phone's
+        camera: a portrait video's width is its short side, where that lens sees ~43°; 70°
+        across it put a person ~1.8× too near)."""
         w, h = size_wh
+        if hfov_deg is None and w > 0 and h > 0:
+            half = np.tan(0.5 * np.deg2rad(DEFAULT_LONG_SIDE_FOV_DEG)) * w / max(w, h)
+            hfov_deg = float(np.rad2deg(2 * np.arctan(half)))
         if not (np.isfinite(hfov_deg) and 0 < hfov_deg < 180):
             raise ValueError(f"camera {name!r}: horizontal FOV must be between 0 and 180 degrees, got {hfov_deg}")
         if not (w > 0 and h > 0):

@@ -79,7 +79,9 @@ class CameraConfig(Section):
     height: int = Field(720, gt=0, le=16384, description="requested height, pixels")
     fps: float = Field(30.0, ge=0.01, description="requested frame rate")
     fourcc: str = Field("MJPG", min_length=4, max_length=4, description="v4l2 pixel format")
-    hfov_deg: float = Field(70.0, gt=1, lt=179, description="horizontal FOV used when no calibration is given")
+    hfov_deg: float | None = Field(None, gt=1, lt=179, description="field of view across the frames' width "
+                                   "(degrees) used when no calibration is given; unset: 70 across their long "
+                                   "side (a webcam's or phone's; a portrait video's width is its short side)")
     realtime: bool = Field(True, description="files: replay at recorded timing (false = as fast as possible)")
     loop: bool = Field(False, description="files: start again at the end")
     time_offset_ms: float = Field(0.0, ge=-3_600_000, le=3_600_000, allow_inf_nan=False,

@@ -30,7 +30,6 @@ from mocapd.fitting.types import HALPE_26, HALPE_BONES, N_KP
 log = logging.getLogger(__name__)
 
 
-DEFAULT_HFOV = 70.0  # degrees: --hfov when neither it nor a calibration is given
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -50,8 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--hfov",
         type=number_arg(float, 1, 179),  # the range the daemon config's hfov_deg allows
         default=None,
-        help=f"horizontal FOV (deg, 1..179; default {DEFAULT_HFOV:g}) when no calibration is given: across the "
-        "frames' width as read (a portrait video's narrow side: a phone's ~70 deg landscape FOV is ~43 there)",
+        help="field of view across the frames' width as read (deg, 1..179) when no calibration is given; "
+        "default: 70 across their long side (a webcam's or phone's; for a portrait video ~43 across its width)",
     )
     p.add_argument("--overlay", help="write a video with the skeleton drawn on each frame")
     p.add_argument(
@@ -180,7 +179,7 @@ def _camera_model(args, name: str, size_wh):
     from mocapd.calibration.camera import CameraModel
 
     if not args.camera_calib:
-        return CameraModel.from_fov(name, size_wh, DEFAULT_HFOV if args.hfov is None else args.hfov)
+        return CameraModel.from_fov(name, size_wh, args.hfov)  # (None: 70 deg across the long side)
     from mocapd.calibration.formats import load_calibration
 
     cams = load_calibration(args.camera_calib)

@@ -717,3 +717,19 @@ def test_views_of_different_sizes_are_named():
         calibrate_from_detections(board, dets)
     w, h = dets[0].size_wh
     assert f"{w}x{h}: 4 views (v0, v1, v3, v4)" in str(e.value)
+
+
+def test_an_unset_fov_is_the_long_sides_so_a_portrait_video_sees_as_the_same_lens():
+    """Without a calibration or an FOV the camera got 70 deg across its width. For a portrait
+    phone video (1080x1920) that is the short side, where a phone's lens sees ~43 deg: the
+    focal length came out 1.8x too short and a lifted person ~1.8x too near. Unset, the 70 deg
+    are across the long side, so the same lens held either way has the same focal length; a
+    given FOV is still across the width."""
+    land = CameraModel.from_fov("c", (1920, 1080))
+    port = CameraModel.from_fov("c", (1080, 1920))
+    f = 960.0 / np.tan(np.radians(35.0))
+    np.testing.assert_allclose([land.K[0, 0], port.K[0, 0], port.K[1, 1]], [f, f, f])
+    assert CameraModel.from_fov("c", (1080, 1920), 70.0).K[0, 0] == pytest.approx(540.0 / np.tan(np.radians(35.0)))
+    from mocapd.daemon.config import CameraConfig
+
+    assert CameraConfig(name="c", kind="video", path="x.mp4").hfov_deg is None  # (the long side's 70)

@@ -1186,5 +1186,5 @@ def test_keypoints_verb_refuses_options_it_would_ignore(tmp_path, monkeypatch, c
     assert not out.exists()
     assert main(["keypoints", str(imgs), "--out", str(out), "--camera-calib", str(calib), "--camera", "cam01"]) == 0
     np.testing.assert_allclose(np.load(out)["K"], K)
-    assert main(["keypoints", str(imgs), "--out", str(out)]) == 0  # no calibration: the 70 deg default
-    assert np.load(out)["K"][0, 0] == pytest.approx(540 / np.tan(np.radians(35)))
+    assert main(["keypoints", str(imgs), "--out", str(out)]) == 0  # no calibration: 70 deg across the long side
+    assert np.load(out)["K"][0, 0] == pytest.approx(960 / np.tan(np.radians(35)))
