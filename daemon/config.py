@@ -1024,7 +1024,7 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
                 Retargeter(o.channels)
             except (MocapError, ValueError, ArithmeticError) as e:
                 probs.add(("outputs", i), str(e))
-    _check_file_outputs(data, base, probs)
+    _check_file_outputs(data, base, probs, check_files)
     _check_shared_links(data, base, probs)
     _check_output_names(data, probs)
     _check_tcp_ports(data, probs)
@@ -1105,14 +1105,19 @@ def _check_tcp_ports(data: dict, probs: _Problems) -> None:
         seen.append((host, port, loc, what))
 
 
-def _check_file_outputs(data: dict, base: Config, probs: _Problems) -> None:
-    """Two enabled file outputs (bvh, amass) on one path would fight over one take."""
+def _check_file_outputs(data: dict, base: Config, probs: _Problems, check_files: bool = False) -> None:
+    """Two enabled file outputs (bvh, amass) on one path would fight over one take; with
+    ``check_files`` each one's folder must be writable, as ``recording.dir`` must (the sink
+    retried its open for ever and every take was lost: a relative path under the shipped
+    unit lies in the read-only /etc/mocapd)."""
     seen: dict[Path, int] = {}
     for i, raw in enumerate(_entries(data, "outputs")):
         o = _valid(OutputConfig, raw)
         if o is None or not o.enabled or o.kind not in FILE_OUTPUT_KINDS or not o.path:
             continue
         p = output_file(o, base.outputs_dir()).resolve()
+        if check_files and (why := _dir_problem(p.parent)):
+            probs.add(("outputs", i, "path"), why)
         if p in seen:
             probs.add(("outputs", i, "path"), f"{p} is also outputs[{seen[p]}].path: two file outputs "
                       "cannot write one take (give each its own path)")  # fmt: skip

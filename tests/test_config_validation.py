@@ -256,6 +256,24 @@ def test_recording_dir_must_be_writable_when_recording(tmp_path):
     assert not (tmp_path / "new").exists() and [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 
 
+def test_file_output_folder_must_be_writable(tmp_path):
+    """A bvh / amass output whose folder cannot be written is refused naming its path (run,
+    its reload, check-config), as recording.dir is: under the shipped unit a relative path lies
+    in /etc/mocapd (ProtectSystem=strict: read-only), and the daemon ran, retried the open
+    and lost every take while check-config said ok."""
+    (tmp_path / "afile").write_text("")
+    for kind, path, why in (("amass", "/proc/nope/take.npz", "/proc"), ("bvh", "afile/b.bvh", "not a folder")):
+        text = CAMERA + f'[[outputs]]\nkind = "{kind}"\npath = "{path}"\n'
+        ((line, k, msg),) = problems(write(tmp_path, text))
+        assert (line, k) == (6, "outputs[0].path") and why in msg and "cannot make or write folder" in msg
+        # the verbs that read a section or two do not look; a disabled output is not checked
+        _load_config(write(tmp_path, text))
+        load_config(write(tmp_path, text + "enabled = false\n"))
+    # a folder still to be made is fine (nothing is left behind)
+    cfg = load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "amass"\npath = "takes/new/t.npz"\n'))
+    assert cfg.outputs[0].path == "takes/new/t.npz" and not (tmp_path / "takes").exists()
+
+
 @pytest.mark.parametrize("kind,path,why", [
     ("video", "take/cam0.mp4", "video file not found"),  # mocapd run used to retry forever
     ("mcap", "session.mcap", "recording not found"),
