@@ -45,7 +45,7 @@ from pathlib import Path
 from mocapd.daemon import logsetup
 from mocapd.daemon.config import Config, load_config
 from mocapd.daemon.control import METRICS_URL_NAME
-from mocapd.daemon.errors import ConfigError, MocapError
+from mocapd.daemon.errors import ConfigError, MocapError, format_problem
 from mocapd.daemon.notify import Notifier
 from mocapd.daemon.pipeline import Components, Pipeline, default_components
 
@@ -272,6 +272,7 @@ class Service:
         self.ready_sent = False
         self.reloads = 0
         self.reload_failures = 0
+        self.reload_refused: str | None = None  # why the config file on disk was refused at reload
         self._interrupts = 0
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
@@ -364,6 +365,8 @@ class Service:
             line += f", E-STOP LATCHED{f' ({why})' if why else ''}"
         for down in list(self.endpoints_down.values()):
             line += f", {down.note}"
+        if self.reload_refused:
+            line += f", running the previous config (reload refused: {self.reload_refused})"
         return line
 
     def _components_for_build(self) -> Components:
@@ -675,16 +678,17 @@ class Service:
         try:
             new = load_config(self.config_path, check_files=True)
         except ConfigError as e:
-            self.reload_failures += 1
             log.error("reload refused, keeping the running config:\n%s", e)
-            self.notify.status(f"reload refused: {str(e).splitlines()[0]}")
+            probs = e.problems
+            self._refuse_reload(format_problem(*probs[0]) + (
+                f" (and {len(probs) - 1} more problem{'s' if len(probs) > 2 else ''})" if len(probs) > 1 else "")
+                if probs else str(e).splitlines()[0])
             return False
         hw = _hardware_outputs(new)
         if hw and self.control is None:
-            self.reload_failures += 1
             log.error("reload refused, keeping the running config: it adds hardware (%s), and this "
                       "daemon serves no control socket (`mocapd estop` could not stop it)", ", ".join(hw))
-            self.notify.status("reload refused: hardware without a control socket")
+            self._refuse_reload(f"{new.source}: hardware ({', '.join(hw)}) without a control socket")
             return False
         log.info("reloading config %s", new.source)
         for sec in ("metrics", "preview"):
@@ -700,14 +704,22 @@ class Service:
             self.pipeline = self._build(new)
             self.cfg = new
         except MocapError as e:
-            self.reload_failures += 1
             log.error("reload failed (%s): restarting with the previous config", e)
+            self._refuse_reload(f"its pipeline did not start: {e}")
             self.pipeline = self._build(self.cfg)
             release_freed_memory()
             return False
         release_freed_memory()  # the replaced pipeline's memory, back to the OS
         self.reloads += 1
+        self.reload_refused = None
         return True
+
+    def _refuse_reload(self, why: str) -> None:
+        """A reload refused (the old config runs on): STATUS= says why at once, and every later
+        STATUS= line (and ``mocapd estop --status``) says so until a reload takes."""
+        self.reload_failures += 1
+        self.reload_refused = why
+        self.notify.status(f"reload refused, running the previous config: {why}")
 
     def _teardown_pipeline(self, force: bool) -> bool:
         if self.pipeline is None:

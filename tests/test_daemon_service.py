@@ -844,6 +844,51 @@ def test_an_estop_input_trip_reaches_the_service_its_page_and_status(tmp_path, c
                     "refused": (True, True), "cleared": (False, False)}
 
 
+def test_a_refused_reload_names_the_key_in_status_until_a_reload_takes(tmp_path, caplog):
+    """systemd's STATUS= (what `systemctl status` shows after `systemctl reload`) named only
+    "reload refused: m.toml: 1 problem(s) in config", and an interval later nothing said that
+    the file on disk was not running. It names the first problem (file:line: key: message)
+    and says so on every STATUS= (and `mocapd estop --status`) until a reload takes."""
+    sock = str(tmp_path / "n.sock")
+    lis = NotifyListener(sock)
+    cfg = write_cfg(tmp_path / "m.toml")
+    rig = FakeRig(fps=100)
+    svc = Service(cfg, make_components(rig, [FakeSink(queue_len=10000)]), Notifier(env={"NOTIFY_SOCKET": sock}))
+    marks = {}
+
+    def script():
+        try:
+            assert svc.started.wait(5)
+            assert wait_until(lambda: lis.has("READY=1"), 5)
+            good = cfg.read_text()
+            cfg.write_text(good + "\n[fitting]\nitres = 3\niters = -1\n")
+            marks["bad"] = time.monotonic()
+            kill(signal.SIGHUP)
+            assert wait_until(lambda: svc.reload_failures == 1, 5)
+            time.sleep(0.5)  # several periodic lines (status_interval_s = 0.1)
+            marks["status"] = svc._status_line()
+            cfg.write_text(good)
+            marks["good"] = time.monotonic()
+            kill(signal.SIGHUP)
+            assert wait_until(lambda: svc.reloads == 1, 5)
+            assert wait_until(lambda: any(ts > marks["good"] and m.startswith("STATUS=") for ts, m in lis.msgs), 3)
+            time.sleep(0.3)
+        finally:
+            kill(signal.SIGTERM)
+
+    try:
+        _run_with(svc, script, caplog)
+    finally:
+        lis.close()
+    bad = [m for ts, m in lis.msgs if marks["bad"] < ts < marks["good"] and m.startswith("STATUS=")]
+    where = f"{cfg}:23: fitting.itres: unknown key (typo?)"
+    assert bad[0] == f"STATUS=reload refused, running the previous config: {where} (and 1 more problem)"
+    assert len(bad) > 2 and all(where in m for m in bad)
+    assert where in marks["status"]
+    after = [m for ts, m in lis.msgs if ts > marks["good"] and m.startswith("STATUS=")]
+    assert after and "refused" not in after[-1]
+
+
 def test_status_says_a_clear_at_once_and_a_refused_reload_stays_up_and_pings_survive_reloads(tmp_path, caplog):
     """STATUS= follows a cleared e-stop at once (the clear marked it shown itself, so systemd
     kept "E-STOP LATCHED" until the next periodic line); a refused reload's "reload refused"
