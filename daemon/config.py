@@ -38,6 +38,16 @@ class Section(BaseModel):
             raise ValueError("a NUL character (\\u0000) is not allowed here")
         return v
 
+    @field_validator("*")
+    @classmethod
+    def _no_env_var_in_a_path(cls, v, info):
+        # nothing expands $VAR in a path: "${STATE_DIRECTORY}/recordings" passed check-config
+        # and the daemon wrote into a folder of that name beside the config
+        if info.field_name in _PATH_KEYS.get(cls.__name__, ()) and isinstance(v, str) and (m := _ENV_VAR.search(v)):
+            raise ValueError(f"environment variables are not expanded ({m.group(0)}) in a path: write the path "
+                             "out (a relative path is taken from the config file's folder; ~ is the user's home)")
+        return v
+
     @field_validator("*", mode="before")
     @classmethod
     def _no_bool_for_a_number(cls, v, info):
@@ -48,6 +58,13 @@ class Section(BaseModel):
             if bool not in kinds and kinds & {int, float}:
                 raise ValueError("true or false is not a value for this key (a number is)")
         return v
+
+
+#: the keys of each section that name a file or folder (checked by Section._no_env_var_in_a_path)
+_PATH_KEYS = {"CameraConfig": ("path",), "RigConfig": ("calibration",), "ModelConfig": ("path",),
+              "FittingConfig": ("body",), "OutputConfig": ("path", "dbc", "port", "estop_input"),
+              "RecordingConfig": ("dir",), "RefineConfig": ("queue_dir", "body")}
+_ENV_VAR = re.compile(r"\$(\{[A-Za-z_][A-Za-z0-9_]*\}|[A-Za-z_][A-Za-z0-9_]*)")
 
 
 def _plain_types(ann) -> set:

@@ -256,6 +256,38 @@ def test_recording_dir_must_be_writable_when_recording(tmp_path):
     assert not (tmp_path / "new").exists() and [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
 
 
+@pytest.mark.parametrize("section,key,value", [
+    ("cameras", "path", '"$HOME/videos/cam0.mp4"'),
+    ("recording", "dir", '"${STATE_DIRECTORY}/recordings"'),
+    ("refine", "queue_dir", '"$XDG_STATE_HOME/mocapd"'),
+    ("rig", "calibration", '"${CONFIGURATION_DIRECTORY}/calib.toml"'),
+    ("fitting", "body", '"$MODELS/smpl.npz"'),
+])
+def test_an_environment_variable_in_a_path_is_refused_naming_it(tmp_path, section, key, value):
+    """Nothing expands $VAR in a config path: "${STATE_DIRECTORY}/recordings" passed
+    check-config and the daemon recorded into a folder named "${STATE_DIRECTORY}" beside the
+    config (under the shipped unit: refused, read-only). It is named, with what to write."""
+    camera = '[[cameras]]\nname = "cam0"\nkind = "video"\n'
+    text, (line, dotted) = one_key(section, key, value, camera=camera)
+    if section != "cameras":
+        text = camera + 'path = "cam0.mp4"\n' + text.removeprefix(CAMERA)
+        line += 1
+        (tmp_path / "cam0.mp4").write_bytes(b"x")
+    found = [(n, k, m) for n, k, m in problems(write(tmp_path, text)) if k == dotted]
+    assert found and found[0][0] == line, found
+    var = value.strip('"').split("/")[0]
+    assert f"environment variables are not expanded ({var})" in found[0][2]
+    assert not any(p.name.startswith("$") for p in tmp_path.iterdir())
+
+
+def test_an_environment_variable_in_an_output_path_is_refused(tmp_path):
+    text = CAMERA + '[[outputs]]\nkind = "amass"\npath = "$HOME/take.npz"\n'
+    ((line, k, msg),) = problems(write(tmp_path, text))
+    assert (line, k) == (6, "outputs[0].path") and "environment variables are not expanded ($HOME)" in msg
+    # a $ that names no variable is a file name like any other
+    load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "amass"\npath = "take$1.npz"\n'))
+
+
 def test_file_output_folder_must_be_writable(tmp_path):
     """A bvh / amass output whose folder cannot be written is refused naming its path (run,
     its reload, check-config), as recording.dir is: under the shipped unit a relative path lies
