@@ -348,6 +348,7 @@ class McapRecorder:
         self.counts: Counter = Counter()
         self._lock = threading.Lock()
         self._pending_since: float | None = None
+        self._flush_failures = 0  # the flusher's refused flushes in a row (_flush_loop)
         self._closed = False
         self._stop = threading.Event()
         self._w.flush()
@@ -437,6 +438,9 @@ class McapRecorder:
     def _flush_locked(self) -> None:
         self._w.flush()
         self._pending_since = None
+        if self._flush_failures:  # (the flusher's refusals were logged: say that it ended)
+            log.warning("recording %s: flushes again (after %d refused)", self.path, self._flush_failures)
+            self._flush_failures = 0
 
     @staticmethod
     def _flush_loop(ref, stop: threading.Event, period: float) -> None:
@@ -452,7 +456,14 @@ class McapRecorder:
                     try:
                         self._flush_locked()
                     except OSError as e:  # reported on the next write / close
-                        log.error("recording %s: flush failed: %s", self.path, e)
+                        # (tried again every tick: the first refusal and every 100th are logged,
+                        # not 8 a second into a journal on the full disk)
+                        self._flush_failures += 1
+                        if self._flush_failures == 1:
+                            log.error("recording %s: flush failed: %s (retried)", self.path, e)
+                        elif self._flush_failures % 100 == 0:
+                            log.error("recording %s: %d flushes refused so far, latest: %s", self.path,
+                                      self._flush_failures, e)
             del self
 
     # ------------------------------------------------------------- public

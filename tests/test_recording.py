@@ -180,6 +180,38 @@ def test_chunks_are_closed_by_time_even_when_idle(tmp_path, frames):
         rec.write_frame(frames[0])
 
 
+def test_a_full_disk_is_logged_once_by_the_flusher_not_every_tick(tmp_path, frames, caplog):
+    """The flusher retried a chunk the disk refused every chunk_seconds / 4 and logged each
+    refusal at error (a full disk: 8 lines a second, 20 with the writes', into the journal on
+    that disk). The first refusal is logged, then every 100th with the count, and the
+    flushes' return once the disk takes them again."""
+    rec = McapRecorder(tmp_path / "full.mcap", RecordingConfig(chunk_seconds=0.04))  # a tick every 10 ms
+    real = rec._w.flush
+    calls = []
+
+    def refused():
+        calls.append(1)
+        raise OSError(28, "No space left on device")
+
+    try:
+        rec.write_frame(frames[0])
+        with caplog.at_level("INFO", logger="mocapd.recording"):
+            rec._w.flush = refused
+            deadline = time.monotonic() + 10
+            while len(calls) < 30 and time.monotonic() < deadline:
+                time.sleep(0.02)
+            rec._w.flush = real
+            deadline = time.monotonic() + 5
+            while "flushes again" not in caplog.text and time.monotonic() < deadline:
+                time.sleep(0.02)
+    finally:
+        rec._w.flush = real
+        rec.close()
+    failed = [r for r in caplog.records if "flush failed" in r.getMessage()]
+    assert len(calls) >= 30 and len(failed) == 1 and "No space left on device" in failed[0].getMessage()
+    assert "flushes again" in caplog.text
+
+
 def test_truncated_anywhere_reads_a_prefix(tmp_path, frames):
     path = tmp_path / "full.mcap"
     with McapRecorder(path, RecordingConfig(chunk_bytes=4000)) as rec:   # several small chunks
