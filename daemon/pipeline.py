@@ -329,6 +329,7 @@ class _RecorderThread:
         self.drops = 0
         self.errors = 0
         self.written = 0
+        self.failing: str | None = None  # the latest write's error while writes fail (STATUS=)
         self._t = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._t.start()
 
@@ -358,8 +359,10 @@ class _RecorderThread:
             try:
                 getattr(self.rec, kind)(*args)
                 self.written += 1
+                self.failing = None
             except Exception as e:  # a failing recorder must not stop capture
                 self.errors += 1
+                self.failing = str(e)
                 _stage_error("recording", e)
 
     def close(self, timeout: float) -> bool:
@@ -2218,7 +2221,8 @@ class Pipeline:
         return self.metrics.rates[stage].rate()
 
     def status_line(self) -> str:
-        """Short STATUS= text: fps and tracking state."""
+        """Short STATUS= text: fps and tracking state, the outputs not connected and a recording
+        whose writes fail."""
         st = self.tracking.state or "no person"
         cams = sum(1 for w in self.workers.values() if w.up)
         line = (f"{self.fps('publish'):.1f} poses/s, {st}, {self.tracking.ratio * 100:.0f}% tracked, "
@@ -2226,6 +2230,12 @@ class Pipeline:
         ready = getattr(self.fitter, "wait_compiled", None)
         if getattr(self.fitter, "path", None) == "numpy" and not (ready is not None and ready(0)):
             line += ", fitting kernels compiling (numpy path)"  # (once compiled, the next fit switches)
+        down = [s.name for s in getattr(self._fanout, "sinks", ()) if getattr(s, "connected", True) is False]
+        if down:  # (a servo controller unplugged, a port taken: reported and retried)
+            line += f", outputs not connected: {', '.join(down)}"
+        rec = self._recorder
+        if rec is not None and getattr(rec, "failing", None):  # (a full disk: the log says more)
+            line += f", recording failing ({rec.failing})"
         return line
 
 

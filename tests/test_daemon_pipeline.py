@@ -772,6 +772,46 @@ def test_status_says_compiling_only_while_the_kernels_are_not_ready():
     assert "compiling" not in pipe.status_line()
 
 
+def test_status_names_outputs_not_connected_and_a_failing_recording():
+    """STATUS= (systemctl status) read "tracking, 4/4 cameras up" while a servo controller was
+    unplugged and the recording's disk was full: it names the outputs that are not connected
+    and a recording whose writes fail, while they do."""
+    import types
+
+    from mocapd.daemon.pipeline import _RecorderThread
+
+    pipe = Pipeline(config(), make_components(FakeRig()))
+    ns = types.SimpleNamespace
+    pipe._fanout = ns(sinks=[ns(name="arm", connected=False), ns(name="ws", connected=True), ns(name="list"),
+                             ns(name="head", connected=False)])
+    assert pipe.status_line().endswith(", outputs not connected: arm, head")
+    pipe._fanout.sinks[0].connected = pipe._fanout.sinks[3].connected = True
+    assert "not connected" not in pipe.status_line()
+
+    class Rec:
+        full = True
+
+        def write_pose(self, _pose):
+            if self.full:
+                raise OSError(28, "No space left on device")
+
+        def close(self):
+            pass
+
+    rec = Rec()
+    pipe._recorder = _RecorderThread(rec, lossless=False)
+    try:
+        pipe._recorder.put("write_pose", None)
+        assert wait_until(lambda: pipe._recorder.errors == 1, 2)
+        assert pipe.status_line().endswith(", recording failing ([Errno 28] No space left on device)")
+        rec.full = False
+        pipe._recorder.put("write_pose", None)
+        assert wait_until(lambda: pipe._recorder.written == 1, 2)
+        assert "recording" not in pipe.status_line()
+    finally:
+        pipe._recorder.close(1.0)
+
+
 def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
     """A calibration that does not fit a camera's frames (another aspect: a 270x480 copy of a
     1088x1920 view) is refused ("does not fit its frames"), but the source still carried it on
