@@ -731,10 +731,41 @@ def _line_for(loc: tuple, lines: dict[tuple, int]) -> int | None:
     return None
 
 
+def _model_in(ann) -> type[BaseModel] | None:
+    """The config model an annotation holds (through list, Optional and Annotated), or None."""
+    import typing
+
+    if isinstance(ann, type) and issubclass(ann, BaseModel):
+        return ann
+    for a in typing.get_args(ann):
+        if (m := _model_in(a)) is not None:
+            return m
+    return None
+
+
+def nearest_key(loc: tuple) -> str | None:
+    """The key of the section at ``loc`` (a dotted key path, list indices included) nearest in
+    spelling to its last part (``fsp``: ``fps``), or None."""
+    import difflib
+
+    model: type[BaseModel] | None = Config
+    for part in loc[:-1]:
+        if isinstance(part, int):
+            continue
+        f = model.model_fields.get(part) if model is not None else None
+        model = _model_in(f.annotation) if f is not None else None
+        if model is None:
+            return None
+    fields = [k for k, f in model.model_fields.items() if not f.exclude]
+    near = difflib.get_close_matches(str(loc[-1]), fields, n=1, cutoff=0.6) if loc else []
+    return near[0] if near else None
+
+
 def _describe(err: dict) -> str:
     t = err.get("type", "")
     if t == "extra_forbidden":
-        return "unknown key (typo?)"
+        near = nearest_key(tuple(err.get("loc", ())))
+        return f"unknown key (did you mean {near}?)" if near else "unknown key (typo?)"
     if t == "missing":
         return "required key is missing"
     msg = err.get("msg", "invalid").removeprefix("Value error, ")  # (pydantic's prefix for our own checks)

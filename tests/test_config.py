@@ -63,6 +63,26 @@ def test_misspelled_key_names_key_and_line(tmp_path):
     assert file == str(p) and line == 11 and key == "cameras[1].fsp" and "unknown key" in msg
 
 
+@pytest.mark.parametrize("text,key,msg", [
+    ('[[cameras]]\nname = "a"\nkind = "v4l2"\nfsp = 30\n', "cameras[0].fsp", "unknown key (did you mean fps?)"),
+    ('[daemon]\nstatus_intervall_s = 3\n', "daemon.status_intervall_s",
+     "unknown key (did you mean status_interval_s?)"),
+    ('[camera]\nname = "a"\n', "camera", "unknown key (did you mean cameras?)"),
+    ('[[outputs]]\nkind = "maestro"\nport = "loop://"\n[[outputs.channels]]\nname = "e"\nindex = 0\n'
+     'joint = "l_elbow"\nangle = "euler_y"\nmaxspeed = 3\n', "outputs[0].channels[0].maxspeed",
+     "unknown key (did you mean max_speed?)"),
+    ('[filter]\nwobble = 1\n', "filter.wobble", "unknown key (typo?)"),
+])
+def test_an_unknown_key_names_the_nearest_key(tmp_path, text, key, msg):
+    """A typo'd key said "unknown key (typo?)": the key it was meant as is named when one is
+    near (a user reads which spelling the file wants without opening config/default.toml)."""
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert (key, msg) in [(k, m) for _f, _line, k, m in ei.value.problems], ei.value.problems
+
+
 def test_every_problem_is_reported(tmp_path):
     p = write(tmp_path, """\
         [fitting]

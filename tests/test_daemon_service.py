@@ -881,7 +881,7 @@ def test_a_refused_reload_names_the_key_in_status_until_a_reload_takes(tmp_path,
     finally:
         lis.close()
     bad = [m for ts, m in lis.msgs if marks["bad"] < ts < marks["good"] and m.startswith("STATUS=")]
-    where = f"{cfg}:23: fitting.itres: unknown key (typo?)"
+    where = f"{cfg}:23: fitting.itres: unknown key (did you mean iters?)"
     assert bad[0] == f"STATUS=reload refused, running the previous config: {where} (and 1 more problem)"
     assert len(bad) > 2 and all(where in m for m in bad)
     assert where in marks["status"]
