@@ -1063,6 +1063,9 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
             if check_files and o.enabled:
                 _check_dbc(o, ("outputs", i), probs)
         out.append(o)
+        if check_files and o.enabled and o.estop_input and o.estop_input_mode == "exists":
+            if why := _estop_file_problem(Path(o.estop_input)):
+                probs.add(("outputs", i, "estop_input"), why)
         if check_files and o.enabled and o.kind in HARDWARE_KINDS and len(probs.items) == n0:
             from mocapd.drivers.outputs.hardware import make_driver
             from mocapd.drivers.outputs.retarget import Retargeter
@@ -1077,6 +1080,39 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
     _check_output_names(data, probs)
     _check_tcp_ports(data, probs)
     return out
+
+
+_ESTOP_WHERE = ("give a path in a folder this daemon sees (under the shipped unit e.g. /run/mocapd/ESTOP: "
+                "its /tmp is its own and /home is hidden)")
+
+
+def _estop_file_problem(p: Path) -> str | None:
+    """Why an ``exists``-mode e-stop input file could never be seen by this process (a folder
+    on its path is a file, or cannot be looked into: the shipped unit's ProtectHome hides
+    /home from its user), or None. (The sink reads the path as given.)"""
+    why = _unreadable(p)
+    if why is None and p.parent.exists() and not p.parent.is_dir():
+        why = f"{p.parent} is not a folder"
+    if why is None:
+        return None
+    return f"{why}: an e-stop input file there could never trip the e-stop (estop_input_mode = \"exists\"); {_ESTOP_WHERE}"
+
+
+def estop_folder_note(cfg: Config) -> str | None:
+    """An ``exists``-mode e-stop input whose folder does not exist (yet): it cannot trip the
+    e-stop until the folder is made (a note of check-config and the daemon's start), or None."""
+    for i, o in enumerate(cfg.outputs):
+        if o.enabled and o.estop_input and o.estop_input_mode == "exists":
+            d = Path(o.estop_input).parent
+            try:
+                there = d.is_dir()
+            except OSError:
+                continue  # (refused at load)
+            if not there:
+                return (f"outputs[{i}] ({o.sink_name!r}).estop_input {o.estop_input}: folder {d} does not exist "
+                        "(yet): this e-stop input cannot trip the e-stop until it does (under the shipped unit "
+                        "/run/mocapd exists while the service runs; its /tmp is its own and /home is hidden)")
+    return None
 
 
 def numbered_name(name: str, taken) -> str:
@@ -1343,8 +1379,8 @@ def short_wait_note(cfg: Config) -> str | None:
 
 def live_notes(cfg: Config) -> list[str]:
     """What check-config and the daemon's start say of a valid config that is not what a live
-    rig wants (:func:`free_running_note`, :func:`short_wait_note`)."""
-    return [n for n in (free_running_note(cfg), short_wait_note(cfg)) if n]
+    rig wants (:func:`free_running_note`, :func:`short_wait_note`, :func:`estop_folder_note`)."""
+    return [n for n in (free_running_note(cfg), short_wait_note(cfg), estop_folder_note(cfg)) if n]
 
 
 def free_running_note(cfg: Config) -> str | None:

@@ -2,6 +2,7 @@
 file:line:key; check-config never says "ok" to a config that ``mocapd run`` then refuses or
 crashes on."""
 
+import os
 import textwrap
 from pathlib import Path
 
@@ -286,6 +287,33 @@ def test_an_environment_variable_in_an_output_path_is_refused(tmp_path):
     assert (line, k) == (6, "outputs[0].path") and "environment variables are not expanded ($HOME)" in msg
     # a $ that names no variable is a file name like any other
     load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "amass"\npath = "take$1.npz"\n'))
+
+
+def test_an_estop_input_file_that_could_never_appear_is_refused_or_noted(tmp_path, capsys):
+    """``estop_input_mode = "exists"`` trips when the file exists: one under a file, or in a
+    folder this user cannot look into (the shipped unit's ProtectHome hides /home from it), could
+    never trip it, and the daemon drove the rig with an e-stop that did nothing: refused. One in
+    a folder that does not exist yet (/run/mocapd before the service made it) is noted."""
+    hw = CAMERA + '[[outputs]]\nkind = "maestro"\nname = "arm"\nport = "loop://"\nestop_input = "{p}"\n{mode}' + channel()
+    ((line, k, msg),) = problems(write(tmp_path, hw.format(p=tmp_path / "c.toml" / "estop", mode="")))
+    assert (line, k) == (8, "outputs[0].estop_input") and "is not a folder" in msg and "could never trip" in msg
+    (tmp_path / "shut").mkdir(mode=0o700)
+    if os.geteuid() != 0:  # (root looks into any folder)
+        (tmp_path / "shut").chmod(0)
+        ((_line, k, msg),) = problems(write(tmp_path, hw.format(p=tmp_path / "shut" / "estop", mode="")))
+        (tmp_path / "shut").chmod(0o700)
+        assert k == "outputs[0].estop_input" and "Permission denied" in msg
+    p = write(tmp_path, hw.format(p=tmp_path / "gone" / "estop", mode=""))
+    assert load_config(p).outputs[0].estop_input == str(tmp_path / "gone" / "estop")
+    rc, out = check_config(capsys, p)
+    assert rc == 0 and f"note: outputs[0] ('arm').estop_input {tmp_path / 'gone' / 'estop'}: folder " in out
+    assert "cannot trip the e-stop until it does" in out
+    rc, out = check_config(capsys, write(tmp_path, hw.format(p=tmp_path / "estop", mode="")))
+    assert rc == 0 and "note" not in out
+    # a GPIO value file that cannot be read trips the e-stop (fail safe): not refused, no note
+    rc, out = check_config(capsys, write(tmp_path, hw.format(p=tmp_path / "gone" / "value",
+                                                             mode='estop_input_mode = "high"\n')))
+    assert rc == 0 and "note" not in out
 
 
 def test_file_output_folder_must_be_writable(tmp_path):
