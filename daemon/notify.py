@@ -10,10 +10,18 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import socket
 import time
 
 log = logging.getLogger(__name__)
+
+
+def one_line(text: str) -> str:
+    """A STATUS= text on one line: the datagram's assignments are newline-separated, so a newline
+    in it (an output's name, a refused reload's problem quoting a file) ended the status and sent
+    the rest as assignments of their own. Each line break, with the spaces around it, becomes one space."""
+    return re.sub(r"\s*[\r\n]+\s*", " ", text).strip()
 
 
 class Notifier:
@@ -61,16 +69,16 @@ class Notifier:
         return True
 
     def ready(self, status: str | None = None) -> bool:
-        return self.send("READY=1", *([f"STATUS={status}"] if status else []))
+        return self.send("READY=1", *([f"STATUS={one_line(status)}"] if status else []))
 
     def status(self, text: str) -> bool:
-        return self.send(f"STATUS={text}")
+        return self.send(f"STATUS={one_line(text)}")
 
     def watchdog(self) -> bool:
         return self.send("WATCHDOG=1")
 
     def stopping(self, status: str | None = None) -> bool:
-        return self.send("STOPPING=1", *([f"STATUS={status}"] if status else []))
+        return self.send("STOPPING=1", *([f"STATUS={one_line(status)}"] if status else []))
 
     def reloading(self) -> bool:
         # Type=notify-reload wants MONOTONIC_USEC with RELOADING=1

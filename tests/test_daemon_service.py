@@ -152,6 +152,25 @@ def test_notifier_abstract_socket_and_watchdog_interval():
         lis.close()
 
 
+def test_a_status_text_is_one_line_of_the_datagram(tmp_path):
+    """sd_notify's datagram is newline-separated assignments: a STATUS= text with a newline in it
+    (an output named "arm\\nREADY=1", which STATUS= names while it is not connected; a refused
+    reload's problem quoting a file) ended the status there and sent the rest as assignments of
+    their own."""
+    sock = str(tmp_path / "n.sock")
+    lis = NotifyListener(sock)
+    try:
+        n = Notifier(env={"NOTIFY_SOCKET": sock})
+        assert n.status("reload refused: cannot load DBC x.dbc: Invalid syntax at line 3:\n  BO_ >>!<<\r\nREADY=1")
+        assert n.ready("1/2 cameras up\nWATCHDOG=1")
+        assert wait_until(lambda: len(lis.msgs) == 2, 2)
+    finally:
+        lis.close()
+    assert [m for _, m in lis.msgs] == [
+        "STATUS=reload refused: cannot load DBC x.dbc: Invalid syntax at line 3: BO_ >>!<< READY=1",
+        "READY=1\nSTATUS=1/2 cameras up WATCHDOG=1"]
+
+
 def test_daemon_notify_messages_ready_watchdog_status_stopping(tmp_path):
     sock = str(tmp_path / "notify.sock")
     lis = NotifyListener(sock)
