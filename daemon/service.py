@@ -763,7 +763,8 @@ class Service:
             self.preview = None
         self.notify.close()
         self._unfreeze()
-        log.info("stopped in %.2f s%s", time.monotonic() - t0, "" if ok else " (not everything finished in time)")
+        log.log(logging.INFO if ok else logging.WARNING, "stopped in %.2f s%s", time.monotonic() - t0,
+                "" if ok else ", not everything stopped cleanly (see above)")
         return ok
 
     def _unfreeze(self) -> None:

@@ -693,7 +693,10 @@ def test_preview_page_is_served_by_the_daemon_and_fed_from_the_listeners(tmp_pat
     assert seen["status"] == 200 and "<html" in seen["html"].lower()
 
 
-def test_sigterm_finishes_within_the_shutdown_limit_even_with_a_stuck_stage(tmp_path):
+def test_sigterm_finishes_within_the_shutdown_limit_even_with_a_stuck_stage(tmp_path, caplog):
+    """(The last line said "not everything finished in time" for any stop that was not clean, a
+    recording whose close failed on a full disk within 0.8 s of 5 too: it says not cleanly, and
+    the lines above say what.)"""
     from daemon_fakes import FakeFitter
 
     sink = FakeSink()
@@ -712,8 +715,10 @@ def test_sigterm_finishes_within_the_shutdown_limit_even_with_a_stuck_stage(tmp_
     took = time.monotonic() - t_term["t"]
     t.join(5)
     assert took < 2.0 + 1.0  # daemon.shutdown_timeout_s = 2 in this config
-    assert rc == 1  # reported: not everything finished in time
+    assert rc == 1  # reported: not everything stopped cleanly
     assert sink.safe_state  # but the sinks were brought to their safe state
+    assert "did not drain in time" in caplog.text
+    assert [r.levelname for r in caplog.records if "not everything stopped cleanly (see above)" in r.getMessage()] == ["WARNING"]
 
 
 def test_finished_recording_is_queued_for_refinement(tmp_path):
