@@ -58,3 +58,12 @@ def test_systemd_analyze_verify(tmp_path):
     assert r.returncode == 0 and not problems, r.stderr
 
 
+
+
+def test_the_unit_waits_longer_for_a_stop_than_the_daemon_takes():
+    """TimeoutStopSec below daemon.shutdown_timeout_s would SIGKILL the daemon while it brings
+    the sinks to their safe state and flushes the recording."""
+    from mocapd.daemon.config import DaemonConfig
+
+    svc = dict(_unit()["Service"])
+    assert float(svc["TimeoutStopSec"]) >= DaemonConfig().shutdown_timeout_s + 5.0
