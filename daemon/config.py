@@ -706,6 +706,7 @@ def key_lines(text: str) -> dict[tuple, int]:
                 key = tuple(resolved)
                 if i == len(path) - 1 and m.group(1) == "[[":
                     counts[key] = counts.get(key, 0) + 1
+                    out.setdefault(key, n)  # the array itself: at its first header
                     resolved.append(counts[key] - 1)
                 elif key in counts:
                     resolved.append(counts[key] - 1)
@@ -768,6 +769,9 @@ def _describe(err: dict) -> str:
         return f"unknown key (did you mean {near}?)" if near else "unknown key (typo?)"
     if t == "missing":
         return "required key is missing"
+    if t == "list_type" and isinstance(err.get("input"), dict):  # [cameras] for [[cameras]]
+        header = ".".join(str(p) for p in err.get("loc", ()) if not isinstance(p, int))
+        return f"a list of tables: write each entry as [[{header}]], not [{header}]"
     msg = err.get("msg", "invalid").removeprefix("Value error, ")  # (pydantic's prefix for our own checks)
     if "input" in err and t not in ("missing",):
         inp = err["input"]
@@ -777,6 +781,9 @@ def _describe(err: dict) -> str:
 
 
 Problem = tuple[str, int | None, str, str]
+
+#: what pydantic's error locations of a union's branches (``device: str | int``) stand for
+_UNION_BRANCH = {"str": "a string", "int": "an integer", "float": "a number", "bool": "true or false"}
 
 
 def _dotted(loc: tuple) -> str:
@@ -833,8 +840,16 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     try:
         cfg = Config.model_validate(data)
     except ValidationError as e:
+        union: dict[tuple, tuple[list[str], Any]] = {}  # a value of neither type of a union (device = [0])
         for err in e.errors():
-            probs.add(tuple(err["loc"]), _describe(err))
+            loc = tuple(err["loc"])
+            if len(loc) > 1 and loc[-1] in _UNION_BRANCH and err.get("type", "").endswith("_type"):
+                union.setdefault(loc[:-1], ([], err.get("input")))[0].append(_UNION_BRANCH[loc[-1]])
+            else:
+                probs.add(loc, _describe(err))
+        for loc, (kinds, inp) in union.items():
+            got = "" if isinstance(inp, dict | list) and len(repr(inp)) > 60 else f" (got {inp!r})"
+            probs.add(loc, f"Input should be {' or '.join(kinds)}{got}")
     if check_files is None:
         check_files = Path(file).is_file()
     base = Config(source=file)

@@ -226,6 +226,33 @@ def test_key_lines_count_a_nested_array_per_parent_element(tmp_path):
     assert ("outputs", 0, "channels", 2) not in lines
 
 
+def test_a_misspelled_array_of_tables_names_its_line(tmp_path):
+    """`[[camera]]` for `[[cameras]]` was reported without a line ("c.toml: camera: unknown
+    key"): the array is found at its first header; `[cameras]` (a table, not an array of
+    tables) says to write [[cameras]]."""
+    assert key_lines('a = 1\n[[arr]]\nk = 1\n[[arr]]\nk = 2\n')[("arr",)] == 2
+    p = write(tmp_path, 'x = 1\n[[camera]]\nname = "a"\nkind = "v4l2"\n[[camera]]\nname = "b"\n')
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert (2, "camera", "unknown key (did you mean cameras?)") in [(n, k, m) for _f, n, k, m in ei.value.problems]
+    p = write(tmp_path, '[cameras]\nname = "a"\nkind = "v4l2"\n[outputs]\nkind = "vmc"\n')
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    got = [(n, k, m) for _f, n, k, m in ei.value.problems]
+    assert (1, "cameras", "a list of tables: write each entry as [[cameras]], not [cameras]") in got, got
+    assert (4, "outputs", "a list of tables: write each entry as [[outputs]], not [outputs]") in got, got
+
+
+def test_a_value_of_neither_type_of_a_union_is_one_problem(tmp_path):
+    """`device = [0]` was two problems under keys no file has: cameras[0].device.str "should be
+    a valid string" and cameras[0].device.int "should be a valid integer"."""
+    p = write(tmp_path, '[[cameras]]\nname = "a"\nkind = "v4l2"\ndevice = [0]\n')
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert [(n, k, m) for _f, n, k, m in ei.value.problems] == [
+        (4, "cameras[0].device", "Input should be a string or an integer (got [0])")]
+
+
 def test_check_config_cli(tmp_path):
     good = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "check-config", str(DEFAULT_CONFIG)],
                           capture_output=True, text=True)
