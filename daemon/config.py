@@ -858,7 +858,8 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     body = _check_body(_valid(FittingConfig, data.get("fitting")), base, probs, check_files)
     if check_files:
         _check_rig(_valid(RigConfig, data.get("rig")), base, probs, [c.name for c in cams])
-        _check_recording(_valid(RecordingConfig, data.get("recording")), base, probs)
+        _check_recording(_valid(RecordingConfig, data.get("recording")), base, probs,
+                         _valid(RefineConfig, data.get("refine")))
     outs = _check_outputs(data, base, probs, check_files, user_keys)
     if probs.items or cfg is None:
         items = sorted(probs.items, key=lambda p: (p[1] is None, p[1] or 0))
@@ -948,9 +949,16 @@ def _dir_problem(d: Path) -> str | None:
     return None if why is None else f"cannot make or write folder {d}: {why}"
 
 
-def _check_recording(r: RecordingConfig | None, base: Config, probs: _Problems) -> None:
-    if r is not None and r.enabled and (why := _dir_problem(_resolve(base, r.dir))):
+def _check_recording(r: RecordingConfig | None, base: Config, probs: _Problems,
+                     refine: RefineConfig | None = None) -> None:
+    """``recording.dir`` when recording, and ``refine.queue_dir`` when its recordings are queued
+    (``queue_refine``: each failed to queue, at stop or reload): folders that can be written."""
+    if r is None or not r.enabled:
+        return
+    if why := _dir_problem(_resolve(base, r.dir)):
         probs.add(("recording", "dir"), why)
+    if r.queue_refine and refine is not None and (why := _dir_problem(_resolve(base, refine.queue_dir))):
+        probs.add(("refine", "queue_dir"), why)
 
 
 #: camera kinds that read a path, and what it must be

@@ -316,6 +316,17 @@ def test_an_estop_input_file_that_could_never_appear_is_refused_or_noted(tmp_pat
     assert rc == 0 and "note" not in out
 
 
+def test_refine_queue_dir_must_be_writable_when_recordings_are_queued(tmp_path):
+    """recording.queue_refine with a queue folder that cannot be written: every finished
+    recording failed to queue at stop or reload, logged only then (under the shipped unit a
+    relative refine.queue_dir lies in the read-only /etc/mocapd)."""
+    rec = CAMERA + '[recording]\nenabled = true\ndir = "rec"\nqueue_refine = true\n[refine]\nqueue_dir = "{q}"\n'
+    ((line, k, msg),) = problems(write(tmp_path, rec.format(q="/proc/nope/q")))
+    assert (line, k) == (9, "refine.queue_dir") and "cannot make or write folder" in msg
+    load_config(write(tmp_path, rec.format(q="new/q")))  # (made when the first job is queued)
+    load_config(write(tmp_path, rec.replace("queue_refine = true", "queue_refine = false").format(q="/proc/nope/q")))
+
+
 def test_file_output_folder_must_be_writable(tmp_path):
     """A bvh / amass output whose folder cannot be written is refused naming its path (run,
     its reload, check-config), as recording.dir is: under the shipped unit a relative path lies
