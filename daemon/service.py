@@ -716,7 +716,8 @@ class Service:
 
     def _refuse_reload(self, why: str) -> None:
         """A reload refused (the old config runs on): STATUS= says why at once, and every later
-        STATUS= line (and ``mocapd estop --status``) says so until a reload takes."""
+        STATUS= line (and the control socket's status reply, ``mocapd estop --status --json``)
+        says so until a reload takes."""
         self.reload_failures += 1
         self.reload_refused = why
         self.notify.status(f"reload refused, running the previous config: {why}")

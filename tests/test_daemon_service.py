@@ -872,7 +872,7 @@ def test_a_refused_reload_names_the_key_in_status_until_a_reload_takes(tmp_path,
     """systemd's STATUS= (what `systemctl status` shows after `systemctl reload`) named only
     "reload refused: m.toml: 1 problem(s) in config", and an interval later nothing said that
     the file on disk was not running. It names the first problem (file:line: key: message)
-    and says so on every STATUS= (and `mocapd estop --status`) until a reload takes."""
+    and says so on every STATUS= (and the control socket's status reply) until a reload takes."""
     sock = str(tmp_path / "n.sock")
     lis = NotifyListener(sock)
     cfg = write_cfg(tmp_path / "m.toml")
