@@ -87,7 +87,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(_load(args.verb).main(args) or 0)
     except MocapError as e:
-        print(f"mocapd {args.verb}: error: {e}", file=sys.stderr)
+        msg = f"mocapd {args.verb}: error: {e}"
+        if os.environ.get("JOURNAL_STREAM"):  # under systemd: filed at error, as the log lines are
+            msg = "\n".join(f"<3>{line}" for line in msg.splitlines())
+        print(msg, file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

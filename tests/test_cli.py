@@ -132,3 +132,24 @@ def test_the_clis_log_lines_go_to_the_stderr_of_the_moment_and_no_handler_outliv
     assert "Logging error" not in later.getvalue(), later.getvalue()
     assert seen == [1, 1]
     assert (list(root.handlers), root.level) == before
+
+
+def test_a_fatal_error_under_systemd_is_filed_at_error_priority(tmp_path, monkeypatch, capsys):
+    """Under systemd (JOURNAL_STREAM) the daemon's log lines carry <N> priorities, but the
+    line saying why it did not start ("mocapd run: error: ... 1 problem(s) in config" and each
+    problem) had none: journald filed it at info, and `journalctl -p err -u mocapd` showed
+    nothing of why the service failed. Each of its lines starts with <3> there."""
+    from mocapd.daemon import cli
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[cameras]]\nname = "a"\nkind = "fake"\nfsp = 30\n')
+    monkeypatch.setenv("JOURNAL_STREAM", "8:12345")
+    assert cli.main(["check-config", str(bad)]) == 1  # (check-config's own report: not an error of the verb)
+    capsys.readouterr()
+    assert cli.main(["run", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("<3>mocapd run: error: ") and len(err) == 2
+    assert err[1] == f"<3>{bad}:4: cameras[0].fsp: unknown key (did you mean fps?)"
+    monkeypatch.delenv("JOURNAL_STREAM")
+    assert cli.main(["run", "--config", str(bad)]) == 2
+    assert capsys.readouterr().err.startswith("mocapd run: error: ")
