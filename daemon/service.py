@@ -198,6 +198,26 @@ def _hardware_outputs(cfg) -> list[str]:
     return [o.sink_name for o in cfg.outputs if o.enabled and o.kind in HARDWARE_KINDS]
 
 
+def _service_beside(cfg) -> str | None:
+    """Why this daemon must not start beside the running system service, or None: its config
+    drives hardware, no runtime folder was named on purpose (``MOCAPD_RUNTIME_DIR``,
+    ``RUNTIME_DIRECTORY``) and the service's socket (``/run/mocapd/control.sock``) is live.
+    An operator's ``mocapd run -c /etc/mocapd/mocapd.toml`` in a shell got a socket of its own,
+    so the one-daemon-per-socket rule let it start, and two daemons drove one rig."""
+    from mocapd.daemon import control
+
+    hw = _hardware_outputs(cfg)
+    if not hw or any(os.environ.get(v) for v in ("MOCAPD_RUNTIME_DIR", "RUNTIME_DIRECTORY")):
+        return None
+    svc = control.SERVICE_SOCKET
+    if control.socket_path() == svc or control._probe(svc)[0] != "alive":
+        return None
+    return (f"the system service (its control socket {svc}) already runs, and this config drives hardware "
+            f"({', '.join(hw)}): two daemons would drive the same actuators and `mocapd estop` would stop one; "
+            "refusing to start (stop it: systemctl stop mocapd; or set MOCAPD_RUNTIME_DIR to run a second "
+            "daemon on purpose, on other hardware)")
+
+
 class _PipelineProxy:
     """What the control socket talks to: always the current pipeline (reloads replace it)."""
 
@@ -533,6 +553,8 @@ class Service:
         is a folder someone else could write (UnsafeRuntimeDir: a socket there can be replaced)."""
         from mocapd.daemon.control import ControlRefused, start_control
 
+        if why := _service_beside(self.cfg):
+            raise ControlRefused(why)
         px = _PipelineProxy(self)
         try:
             self.control = start_control(px, on_estop=lambda: self.request_estop("mocapd estop"),

@@ -960,6 +960,63 @@ def test_status_says_a_clear_at_once_and_a_refused_reload_stays_up_and_pings_sur
     assert len(pings) >= 4 and max(np.diff(pings)) < 0.4  # never a gap at systemd's limit
 
 
+def test_a_shell_daemon_beside_the_running_service_refuses_to_drive_hardware(tmp_path, monkeypatch):
+    """`mocapd run -c /etc/mocapd/mocapd.toml` from an operator's shell while the service runs:
+    its socket is another one (the shell's runtime folder), so the one-daemon-per-socket rule
+    let it start, and two daemons drove one rig's actuators (a CAN bus takes both; `mocapd
+    estop` stopped one). With hardware in its config and no runtime folder named on purpose
+    it refuses while the system service's socket is live; MOCAPD_RUNTIME_DIR runs a second
+    daemon on purpose, and a config without hardware runs beside it."""
+    from mocapd.daemon import control as ctl
+    from mocapd.daemon.control import ControlRefused
+
+    srv = tmp_path / "srv"
+    srv.mkdir(mode=0o700)
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(srv / "control.sock"))
+    listener.listen(1)
+    monkeypatch.setattr(ctl, "SERVICE_SOCKET", srv / "control.sock")
+    monkeypatch.delenv("MOCAPD_RUNTIME_DIR")
+    monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))
+    hw = ('\n[[outputs]]\nkind = "maestro"\nname = "arm"\nport = "loop://"\n'
+          '[[outputs.channels]]\nname = "e"\nindex = 0\njoint = "l_elbow"\nangle = "euler_y"\n'
+          'unit = "us"\noffset = 1500.0\nneutral = 1500.0\nmin = 1000.0\nmax = 2000.0\nmax_speed = 1500.0\n')
+    rig = FakeRig(fps=100)
+    svc = Service(write_cfg(tmp_path / "hw.toml", extra=hw), make_components(rig), Notifier(env={}))
+    guard = threading.Timer(10.0, kill, (signal.SIGTERM,))  # a daemon that starts after all ends
+    guard.start()
+    try:
+        with pytest.raises(ControlRefused, match=r"the system service .* already runs, .*drives hardware \(arm\)"):
+            svc.run()
+    finally:
+        guard.cancel()
+        svc.should_exit = True
+        listener.close()
+    assert svc.pipeline is None and not rig.opens and svc.control is None
+    assert not (tmp_path / "xdg" / "mocapd" / "control.sock").exists()
+    # (the rule itself: a live service socket, hardware, no runtime folder named on purpose)
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.service import _service_beside
+
+    cfg_hw, cfg_plain = load_config(tmp_path / "hw.toml"), load_config(write_cfg(tmp_path / "plain.toml"))
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(srv / "live.sock"))
+    listener.listen(1)
+    try:
+        monkeypatch.setattr(ctl, "SERVICE_SOCKET", srv / "live.sock")
+        assert _service_beside(cfg_hw) and _service_beside(cfg_plain) is None
+        monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(tmp_path / "own"))
+        assert _service_beside(cfg_hw) is None
+        monkeypatch.delenv("MOCAPD_RUNTIME_DIR")
+        monkeypatch.setattr(ctl, "SERVICE_SOCKET", srv / "control.sock")  # (closed: nobody listens)
+        assert _service_beside(cfg_hw) is None
+        monkeypatch.setattr(ctl, "SERVICE_SOCKET", tmp_path / "xdg" / "mocapd" / "control.sock")
+        assert _service_beside(cfg_hw) is None  # (the service itself: its socket is its own)
+    finally:
+        listener.close()
+
+
 def test_hardware_without_a_control_socket_is_refused(tmp_path, monkeypatch, caplog):
     """A control socket that cannot be served (here: a path over the AF_UNIX limit) left a
     daemon driving actuators that `mocapd estop` could not reach, with one log line. With a
