@@ -749,24 +749,44 @@ def nearest_key(loc: tuple) -> str | None:
     spelling to its last part (``fsp``: ``fps``), or None."""
     import difflib
 
+    model = _model_at(loc[:-1])
+    if model is None:
+        return None
+    fields = [k for k, f in model.model_fields.items() if not f.exclude]
+    near = difflib.get_close_matches(str(loc[-1]), fields, n=1, cutoff=0.6) if loc else []
+    return near[0] if near else None
+
+
+def _model_at(loc: tuple) -> type[BaseModel] | None:
+    """The config model of the table at ``loc`` (a key path, list indices included), or None."""
     model: type[BaseModel] | None = Config
-    for part in loc[:-1]:
+    for part in loc:
         if isinstance(part, int):
             continue
         f = model.model_fields.get(part) if model is not None else None
         model = _model_in(f.annotation) if f is not None else None
         if model is None:
             return None
-    fields = [k for k, f in model.model_fields.items() if not f.exclude]
-    near = difflib.get_close_matches(str(loc[-1]), fields, n=1, cutoff=0.6) if loc else []
-    return near[0] if near else None
+    return model
+
+
+def _unknown_key(loc: tuple) -> str:
+    """The message of an unknown key at ``loc``: the key of its table's parent it is (a key
+    written after an array of tables' header lands in that array's entry), else the nearest
+    key in spelling."""
+    if len(loc) >= 4 and isinstance(loc[-2], int) and (parent := _model_at(loc[:-3])) is not None \
+            and loc[-1] in parent.model_fields:
+        header = ".".join(str(p) for p in loc[:-2] if not isinstance(p, int))
+        return (f"unknown key: {loc[-1]} is a key of {_dotted(loc[:-3])}, not of its {loc[-3]}: write it above "
+                f"its first [[{header}]] (every key after a table's header is that table's)")
+    near = nearest_key(loc)
+    return f"unknown key (did you mean {near}?)" if near else "unknown key (typo?)"
 
 
 def _describe(err: dict) -> str:
     t = err.get("type", "")
     if t == "extra_forbidden":
-        near = nearest_key(tuple(err.get("loc", ())))
-        return f"unknown key (did you mean {near}?)" if near else "unknown key (typo?)"
+        return _unknown_key(tuple(err.get("loc", ())))
     if t == "missing":
         return "required key is missing"
     if t == "list_type" and isinstance(err.get("input"), dict):  # [cameras] for [[cameras]]

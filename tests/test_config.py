@@ -253,6 +253,21 @@ def test_a_value_of_neither_type_of_a_union_is_one_problem(tmp_path):
         (4, "cameras[0].device", "Input should be a string or an integer (got [0])")]
 
 
+def test_an_output_key_after_its_channels_says_where_it_belongs(tmp_path):
+    """TOML puts every key after a [[outputs.channels]] header into that channel: an output's
+    own key appended at the end of its block (estop_input, rate_hz) was "unknown key (typo?)"."""
+    p = write(tmp_path, '[[cameras]]\nname = "a"\nkind = "fake"\n[[outputs]]\nkind = "maestro"\nport = "loop://"\n'
+                        '[[outputs.channels]]\nname = "e"\nindex = 0\njoint = "l_elbow"\nangle = "euler_y"\n'
+                        'unit = "us"\noffset = 1500.0\nneutral = 1500.0\nmin = 1000.0\nmax = 2000.0\n'
+                        'max_speed = 1500.0\nestop_input = "/run/mocapd/ESTOP"\n')
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert [(n, k, m) for _f, n, k, m in ei.value.problems] == [
+        (18, "outputs[0].channels[0].estop_input", "unknown key: estop_input is a key of outputs[0], not of its "
+         "channels: write it above its first [[outputs.channels]] (every key after a table's header is that "
+         "table's)")]
+
+
 def test_check_config_cli(tmp_path):
     good = subprocess.run([sys.executable, "-m", "mocapd.daemon.cli", "check-config", str(DEFAULT_CONFIG)],
                           capture_output=True, text=True)
