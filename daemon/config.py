@@ -962,10 +962,11 @@ def _check_rig(r: RigConfig | None, base: Config, probs: _Problems, names: list[
 
 
 def _dir_problem(d: Path) -> str | None:
-    """Why new files cannot be written into folder ``d`` (nothing made there), or None."""
+    """Why new files cannot be written into folder ``d`` (nothing made there), or None. A full
+    disk is not the config's problem: the daemon starts, and its writers report and retry."""
     from mocapd.daemon.writable import write_problem
 
-    why = write_problem(d, create=False)
+    why = write_problem(d, create=False, full_ok=True)
     return None if why is None else f"cannot make or write folder {d}: {why}"
 
 

@@ -7,6 +7,7 @@ earlier one of them from a user's image of the same name."""
 
 from __future__ import annotations
 
+import errno
 import io
 import os
 import struct
@@ -29,14 +30,15 @@ def same_file(out: str | Path, other: str | Path | None) -> bool:
     return other is not None and Path(out).expanduser().resolve() == Path(other).expanduser().resolve()
 
 
-def write_problem(folder: str | Path, create: bool = True) -> str | None:
+def write_problem(folder: str | Path, create: bool = True, full_ok: bool = False) -> str | None:
     """Why a new file cannot be written into ``folder`` (the system's reason, e.g. "Permission
     denied"; callers name the folder and the option), or None.
 
     ``create``: make the folder (and its parents) first and write a temporary file in it.
     Without: leave nothing behind — an empty folder is made and removed in ``folder`` or,
     when it does not exist yet, in its nearest existing parent (so its creation would
-    succeed)."""
+    succeed). ``full_ok``: a disk or quota that is full is no problem (the daemon's config
+    check: a fault of the moment, which its writers report and retry, not of the config)."""
     d = Path(folder)
     try:
         if create:
@@ -51,6 +53,8 @@ def write_problem(folder: str | Path, create: bool = True) -> str | None:
             return f"{p} is not a folder"
         os.rmdir(tempfile.mkdtemp(prefix=".mocapd-check-", dir=p))
     except OSError as e:
+        if full_ok and e.errno in (errno.ENOSPC, errno.EDQUOT):
+            return None
         return str(e.strerror or e)
     return None
 

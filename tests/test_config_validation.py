@@ -327,6 +327,28 @@ def test_refine_queue_dir_must_be_writable_when_recordings_are_queued(tmp_path):
     load_config(write(tmp_path, rec.replace("queue_refine = true", "queue_refine = false").format(q="/proc/nope/q")))
 
 
+def test_a_full_disk_is_no_config_problem(tmp_path, monkeypatch):
+    """The folder checks are for mistakes of the config (a read-only place, no folder, no
+    permission): on a full disk the service refused to start at all, its outputs and motors
+    with it, where a disk that fills while it runs is a fault reported and retried (the take
+    waits in memory). A folder that cannot be written for want of space passes."""
+    import errno
+    import tempfile
+
+    def refused(err):
+        def mkdtemp(*_a, **_k):
+            raise OSError(err, os.strerror(err))
+        return mkdtemp
+
+    text = (CAMERA + '[recording]\nenabled = true\ndir = "rec"\nqueue_refine = true\n'
+            '[[outputs]]\nkind = "amass"\npath = "takes/t.npz"\n')
+    for err in (errno.ENOSPC, errno.EDQUOT):
+        monkeypatch.setattr(tempfile, "mkdtemp", refused(err))
+        load_config(write(tmp_path, text))
+    monkeypatch.setattr(tempfile, "mkdtemp", refused(errno.EROFS))
+    assert {k for _n, k, _m in problems(write(tmp_path, text))} == {"recording.dir", "refine.queue_dir", "outputs[0].path"}
+
+
 def test_file_output_folder_must_be_writable(tmp_path):
     """A bvh / amass output whose folder cannot be written is refused naming its path (run,
     its reload, check-config), as recording.dir is: under the shipped unit a relative path lies
