@@ -47,7 +47,7 @@ import numpy as np
 
 from mocapd.daemon.config import CameraConfig, Config, live_notes
 from mocapd.daemon.control import PERSON_ACTIONS
-from mocapd.daemon.errors import ConfigError, DeviceError, MocapError
+from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, RecordingError
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
 from mocapd.fitting import rotations as rot
@@ -854,6 +854,7 @@ class Pipeline:
         self._done = threading.Event()
         self._lock = threading.Lock()
         self._last_frame_mono = 0.0
+        self.recording_failed: str | None = None  # why the daemon's recording could not start
         self._recorder: _RecorderThread | None = None
         self._fanout = None
         self._sinks: list = []
@@ -1102,7 +1103,16 @@ class Pipeline:
         self._fanout = self.comp.make_fanout(self._sinks)
         self._fanout.start()
         if c.recording.enabled or self.recording_path is not None:
-            self._start_recorder()
+            try:
+                self._start_recorder()
+            except (OSError, RecordingError) as e:
+                if self.recording_path is not None:  # an explicit recording: its command fails
+                    raise
+                # the daemon's recording is one output among others (a full disk at start or
+                # at a reload ended the daemon, its outputs with it): reported, the rest runs
+                self.recording_failed = str(e)
+                log.error("recording: cannot start (%s): capture and outputs run on without it; it is "
+                          "tried again at the next reload or restart", e)
         self._dispatch.start()
         self._warm_up()
         for w in self.workers.values():
@@ -2234,8 +2244,9 @@ class Pipeline:
         if down:  # (a servo controller unplugged, a port taken: reported and retried)
             line += f", outputs not connected: {', '.join(down)}"
         rec = self._recorder
-        if rec is not None and getattr(rec, "failing", None):  # (a full disk: the log says more)
-            line += f", recording failing ({rec.failing})"
+        failing = rec.failing if rec is not None else getattr(self, "recording_failed", None)
+        if failing:  # (a full disk: the log says more)
+            line += f", recording failing ({failing})"
         return line
 
 

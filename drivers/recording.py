@@ -334,8 +334,16 @@ class McapRecorder:
             self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as e:
             raise RecordingError(f"cannot create recording {self.path}: {e}") from e
-        self._w = Writer(self._f, chunk_size=self.cfg.chunk_bytes, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="mocapd")
+        try:
+            self._w = Writer(self._f, chunk_size=self.cfg.chunk_bytes, compression=CompressionType.ZSTD)
+            self._w.start(profile="", library="mocapd")
+            self._f.flush()  # (the header on disk: a full disk is the recording's fault, named, at once)
+        except OSError as e:
+            try:
+                self._f.close()
+            except OSError:
+                pass
+            raise RecordingError(f"cannot create recording {self.path}: {e}") from e
         self.start_monotonic_ns: int | None = None if start_ns is None else int(start_ns)
         self._extra_meta = dict(metadata or {})
         self._meta_written = False

@@ -812,6 +812,32 @@ def test_status_names_outputs_not_connected_and_a_failing_recording():
         pipe._recorder.close(1.0)
 
 
+def test_a_recording_that_cannot_start_leaves_capture_and_outputs_running(tmp_path, caplog):
+    """A full disk at start: the recorder's first write raised, the pipeline's start failed and
+    the daemon exited 2 (at a reload, the old config's build failed the same way: the daemon
+    ended), its outputs and motors with it. The daemon's recording is one output among others:
+    it is reported (log, STATUS=) and the rest runs; an explicit recording (`mocapd record`,
+    replay's --out-recording) still fails its command."""
+    def full(path, cfg):
+        raise OSError(28, "No space left on device")
+
+    sink = FakeSink(queue_len=10000)
+    cfg = config(tmp=tmp_path, recording={"enabled": True, "dir": str(tmp_path / "rec")})
+    pipe = Pipeline(cfg, make_components(FakeRig(), [sink], recorder=full))
+    with caplog.at_level("ERROR"):
+        pipe.start()
+    try:
+        assert wait_until(lambda: len(sink.received) > 5, 5)
+        assert "recording failing ([Errno 28] No space left on device)" in pipe.status_line()
+        assert "recording: cannot start ([Errno 28] No space left on device)" in caplog.text
+    finally:
+        pipe.stop(3)
+    explicit = Pipeline(cfg, make_components(FakeRig(), [FakeSink()], recorder=full))
+    explicit.recording_path = tmp_path / "take.mcap"
+    with pytest.raises(OSError):
+        explicit.start()
+
+
 def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
     """A calibration that does not fit a camera's frames (another aspect: a 270x480 copy of a
     1088x1920 view) is refused ("does not fit its frames"), but the source still carried it on

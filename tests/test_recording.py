@@ -212,6 +212,14 @@ def test_a_full_disk_is_logged_once_by_the_flusher_not_every_tick(tmp_path, fram
     assert "flushes again" in caplog.text
 
 
+@pytest.mark.skipif(not os.path.exists("/dev/full"), reason="needs /dev/full")
+def test_a_recording_on_a_full_disk_fails_to_start_as_a_recording_error():
+    """The recorder's first write (the MCAP header) on a full disk raised a bare OSError, which
+    the daemon's pipeline did not take for a recording's fault; its file was left open."""
+    with pytest.raises(RecordingError, match=r"cannot create recording /dev/full: .*No space left on device"):
+        McapRecorder("/dev/full")
+
+
 def test_truncated_anywhere_reads_a_prefix(tmp_path, frames):
     path = tmp_path / "full.mcap"
     with McapRecorder(path, RecordingConfig(chunk_bytes=4000)) as rec:   # several small chunks
