@@ -282,6 +282,25 @@ def test_a_full_disk_keeps_the_take_and_the_journal_whole(tmp_path, monkeypatch)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["full.npz"]
 
 
+def test_a_take_the_disk_never_took_says_so_and_leaves_no_empty_journal(tmp_path, monkeypatch, caplog):
+    """A disk full from the start: the close said "the rest of the take is in take.npz.partial
+    (mocapd recover)" of a journal of 0 bytes, which recover then removed ("no frame in it")."""
+    def write(fd, data):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(amass.os, "write", write)
+    monkeypatch.setattr(amass, "FLUSH_S", 0.0)
+    (s,) = build_sinks([OutputConfig(kind="amass", path="full.npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, _poses(20))
+    time.sleep(0.2)
+    with caplog.at_level("ERROR"):
+        s.stop(2.0)
+    assert "frames could not be written; nothing of the take reached the disk" in caplog.text
+    assert "mocapd recover" not in caplog.text
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_idle_flush(tmp_path, monkeypatch):
     """No pose for a while (the camera stopped): what came is on disk within FLUSH_S."""
     monkeypatch.setattr(amass, "FLUSH_S", 0.1)

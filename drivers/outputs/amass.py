@@ -423,6 +423,11 @@ class AmassWriter:
             self.flush()
         except RecordingError as e:
             unsaved = len(self._buf)
+            if self._good == 0:  # (a disk full from the start: an empty journal, nothing to recover)
+                self.journal.unlink(missing_ok=True)
+                self._release()
+                raise RecordingError(f"{e}: {unsaved} frames could not be written; nothing of the take "
+                                     "reached the disk") from e
             self._release()
             raise RecordingError(f"{e}: {unsaved} frames could not be written; the rest of the take "
                                  f"is in {self.journal} (mocapd recover)") from e  # fmt: skip
