@@ -854,6 +854,8 @@ class Pipeline:
         self._done = threading.Event()
         self._lock = threading.Lock()
         self._last_frame_mono = 0.0
+        self._first_frame_mono = 0.0  # (processing_stalled: the wait for a first set counts from it)
+        self._last_result_mono = 0.0  # when the latest frame set came through the fit stage
         self.recording_failed: str | None = None  # why the daemon's recording could not start
         self._recorder: _RecorderThread | None = None
         self._fanout = None
@@ -1163,6 +1165,8 @@ class Pipeline:
     def _frame_arrived(self) -> None:
         with self._lock:
             self._last_frame_mono = time.monotonic()
+            if not self._first_frame_mono:
+                self._first_frame_mono = self._last_frame_mono
         self._first_frame.set()
 
     def wait_first_frame(self, timeout: float | None = None) -> bool:
@@ -1176,6 +1180,17 @@ class Pipeline:
         """True when some camera delivered a frame in the last ``within_s``."""
         with self._lock:
             return self._last_frame_mono > 0 and time.monotonic() - self._last_frame_mono < within_s
+
+    def processing_stalled(self, limit_s: float) -> float | None:
+        """How long no frame set came through the fit stage while frames arrive, when that is
+        more than ``limit_s`` (a stage hangs: every set comes through, a view without a
+        person too), else None."""
+        with self._lock:
+            ref = max(self._last_result_mono, self._first_frame_mono)
+            now = time.monotonic()
+            if ref <= 0 or now - self._last_frame_mono >= limit_s or now - ref <= limit_s:
+                return None
+            return now - ref
 
     # lossless multi-view: a camera's source may not run further ahead of the
     # others than this (its frames would pile up in the grouper)
@@ -2022,6 +2037,7 @@ class Pipeline:
                 if self._recorder is not None:
                     self._recorder.put("write_pose", out)
             self.results += 1
+            self._last_result_mono = time.monotonic()
             if self.on_result is not None:
                 self._call_on_result(FrameResult(item.seq, item.timestamp_ns, item.views, kp3d, out, state,
                                            dict(item.trace.stages_ms), e2e_ms))

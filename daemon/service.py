@@ -24,7 +24,8 @@ The service follows the sinks' latch whatever tripped it (an ``estop_input`` too
 sd_notify: ``READY=1`` only once a camera delivered a first good frame,
 ``STATUS=`` every ``daemon.status_interval_s`` and at once when the e-stop latches
 or clears (``E-STOP LATCHED (<reason>)`` while it holds), ``WATCHDOG=1`` every half
-``WATCHDOG_USEC`` but only while frames arrive, ``STOPPING=1`` on shutdown.
+``WATCHDOG_USEC`` but only while frames arrive and frame sets come through the stages (a hung
+stage stops the pings: :meth:`Pipeline.processing_stalled`), ``STOPPING=1`` on shutdown.
 """
 
 from __future__ import annotations
@@ -56,6 +57,9 @@ LOG_STATUS_EVERY_S = 60.0
 #: how often the main loop looks at the sinks' latch (an e-stop input trips it on a sink's
 #: thread): the preview page and STATUS= follow within this
 ESTOP_POLL_S = 0.1
+#: without a systemd watchdog: frames that arrive while no frame set comes through the stages for
+#: this long is reported as a hung stage (with one, its limit, WatchdogSec, is used)
+STALL_S = 30.0
 
 #: a metrics or preview endpoint that cannot listen is tried again after this, the wait doubling
 #: up to ENDPOINT_RETRY_MAX_S (a device fault's rule: reported, retried, never fatal)
@@ -293,6 +297,7 @@ class Service:
         self.reloads = 0
         self.reload_failures = 0
         self.reload_refused: str | None = None  # why the config file on disk was refused at reload
+        self._stall_logged = False  # a hung stage was reported (processing_stalled)
         self._interrupts = 0
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
@@ -385,6 +390,8 @@ class Service:
             line += f", E-STOP LATCHED{f' ({why})' if why else ''}"
         for down in list(self.endpoints_down.values()):
             line += f", {down.note}"
+        if self._stall_logged:
+            line += ", processing stalled (a stage hangs)"
         if self.reload_refused:
             line += f", running the previous config (reload refused: {self.reload_refused})"
         return line
@@ -671,7 +678,18 @@ class Service:
                 self.ready_sent = True
                 self.notify.ready(self._status_line())
                 log.info("first frame: ready")
-            if wd and now >= next_wd and p.frames_flowing(wd):
+            stalled = p.processing_stalled(2 * wd if wd else STALL_S)
+            if stalled is not None and not self._stall_logged:
+                self._stall_logged = True
+                log.error("no frame set came through perception, fusion and fitting for %.0f s while the cameras "
+                          "deliver frames: a stage hangs%s", stalled,
+                          "; the watchdog pings stop (systemd restarts the daemon)" if wd else "")
+                next_status = now
+            elif stalled is None and self._stall_logged:
+                self._stall_logged = False
+                log.warning("frame sets come through again")
+                next_status = now
+            if wd and now >= next_wd and p.frames_flowing(wd) and stalled is None:
                 # (a ping that is due while no frame flows, e.g. just after a reload, is tried
                 # again at the next wake, not an interval later: the gap never exceeds the
                 # watchdog's limit while the pipeline works)

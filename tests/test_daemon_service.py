@@ -152,6 +152,57 @@ def test_notifier_abstract_socket_and_watchdog_interval():
         lis.close()
 
 
+def test_the_watchdog_stops_pinging_while_a_stage_hangs(tmp_path, caplog):
+    """WATCHDOG=1 went out whenever a camera delivered frames: a fitter (or perception, fusion)
+    that hung for good left a daemon that published nothing and that systemd's watchdog never
+    restarted. Every frame set comes through the fit stage (a view without a person too), so
+    frames that arrive while no set comes through for WatchdogSec is a hang: the pings stop
+    (systemd restarts the daemon), the log and STATUS= say so; they go on once sets come again."""
+    class HangingFitter(FakeFitter):
+        def __init__(self):
+            super().__init__()
+            self.hang, self.release = threading.Event(), threading.Event()
+
+        def fit(self, kp, cameras=None):
+            if self.hang.is_set():
+                self.release.wait(10)
+            return super().fit(kp, cameras)
+
+    sock = str(tmp_path / "n.sock")
+    lis = NotifyListener(sock)
+    fitter = HangingFitter()
+    svc = Service(write_cfg(tmp_path / "m.toml"), make_components(FakeRig(fps=100), [FakeSink(queue_len=10000)], fitter),
+                  Notifier(env={"NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "400000"}))  # a ping every 0.2 s
+    marks = {}
+
+    def script():
+        try:
+            assert svc.started.wait(5)
+            assert wait_until(lambda: sum("WATCHDOG=1" in m for _, m in lis.msgs) >= 3, 5)
+            marks["hang"] = time.monotonic()
+            fitter.hang.set()
+            time.sleep(1.6)
+            marks["status"] = svc._status_line()
+            marks["release"] = time.monotonic()
+            fitter.hang.clear()
+            fitter.release.set()
+            n = sum("WATCHDOG=1" in m for _, m in lis.msgs)
+            assert wait_until(lambda: sum("WATCHDOG=1" in m for _, m in lis.msgs) >= n + 3, 3)
+        finally:
+            fitter.release.set()
+            kill(signal.SIGTERM)
+
+    try:
+        _run_with(svc, script, caplog)
+    finally:
+        lis.close()
+    pings = [ts for ts, m in lis.msgs if "WATCHDOG=1" in m]
+    assert not [t for t in pings if marks["hang"] + 0.7 < t < marks["release"]], "pinged while the fitter hung"
+    assert [t for t in pings if t > marks["release"]]
+    assert "processing stalled" in marks["status"]
+    assert sum("no frame set came through" in r.getMessage() for r in caplog.records) == 1
+
+
 def test_a_status_text_is_one_line_of_the_datagram(tmp_path):
     """sd_notify's datagram is newline-separated assignments: a STATUS= text with a newline in it
     (an output named "arm\\nREADY=1", which STATUS= names while it is not connected; a refused
