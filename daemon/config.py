@@ -38,6 +38,16 @@ class Section(BaseModel):
             raise ValueError("a NUL character (\\u0000) is not allowed here")
         return v
 
+    @field_validator("*")
+    @classmethod
+    def _no_env_var_in_a_path(cls, v, info):
+        # nothing expands $VAR in a path: "${STATE_DIRECTORY}/recordings" passed check-config
+        # and the daemon wrote into a folder of that name beside the config
+        if info.field_name in _PATH_KEYS.get(cls.__name__, ()) and isinstance(v, str) and (m := _ENV_VAR.search(v)):
+            raise ValueError(f"environment variables are not expanded ({m.group(0)}) in a path: write the path "
+                             "out (a relative path is taken from the config file's folder; ~ is the user's home)")
+        return v
+
     @field_validator("*", mode="before")
     @classmethod
     def _no_bool_for_a_number(cls, v, info):
@@ -48,6 +58,13 @@ class Section(BaseModel):
             if bool not in kinds and kinds & {int, float}:
                 raise ValueError("true or false is not a value for this key (a number is)")
         return v
+
+
+#: the keys of each section that name a file or folder (checked by Section._no_env_var_in_a_path)
+_PATH_KEYS = {"CameraConfig": ("path",), "RigConfig": ("calibration",), "ModelConfig": ("path",),
+              "FittingConfig": ("body",), "OutputConfig": ("path", "dbc", "port", "estop_input"),
+              "RecordingConfig": ("dir",), "RefineConfig": ("queue_dir", "body")}
+_ENV_VAR = re.compile(r"\$(\{[A-Za-z_][A-Za-z0-9_]*\}|[A-Za-z_][A-Za-z0-9_]*)")
 
 
 def _plain_types(ann) -> set:
@@ -697,6 +714,7 @@ def key_lines(text: str) -> dict[tuple, int]:
                 key = tuple(resolved)
                 if i == len(path) - 1 and m.group(1) == "[[":
                     counts[key] = counts.get(key, 0) + 1
+                    out.setdefault(key, n)  # the array itself: at its first header
                     resolved.append(counts[key] - 1)
                 elif key in counts:
                     resolved.append(counts[key] - 1)
@@ -722,12 +740,66 @@ def _line_for(loc: tuple, lines: dict[tuple, int]) -> int | None:
     return None
 
 
+def _model_in(ann) -> type[BaseModel] | None:
+    """The config model an annotation holds (through list, Optional and Annotated), or None."""
+    import typing
+
+    if isinstance(ann, type) and issubclass(ann, BaseModel):
+        return ann
+    for a in typing.get_args(ann):
+        if (m := _model_in(a)) is not None:
+            return m
+    return None
+
+
+def nearest_key(loc: tuple) -> str | None:
+    """The key of the section at ``loc`` (a dotted key path, list indices included) nearest in
+    spelling to its last part (``fsp``: ``fps``), or None."""
+    import difflib
+
+    model = _model_at(loc[:-1])
+    if model is None:
+        return None
+    fields = [k for k, f in model.model_fields.items() if not f.exclude]
+    near = difflib.get_close_matches(str(loc[-1]), fields, n=1, cutoff=0.6) if loc else []
+    return near[0] if near else None
+
+
+def _model_at(loc: tuple) -> type[BaseModel] | None:
+    """The config model of the table at ``loc`` (a key path, list indices included), or None."""
+    model: type[BaseModel] | None = Config
+    for part in loc:
+        if isinstance(part, int):
+            continue
+        f = model.model_fields.get(part) if model is not None else None
+        model = _model_in(f.annotation) if f is not None else None
+        if model is None:
+            return None
+    return model
+
+
+def _unknown_key(loc: tuple) -> str:
+    """The message of an unknown key at ``loc``: the key of its table's parent it is (a key
+    written after an array of tables' header lands in that array's entry), else the nearest
+    key in spelling."""
+    if len(loc) >= 4 and isinstance(loc[-2], int) and (parent := _model_at(loc[:-3])) is not None \
+            and loc[-1] in parent.model_fields:
+        header = ".".join(str(p) for p in loc[:-2] if not isinstance(p, int))
+        return (f"unknown key: {loc[-1]} is a key of {_dotted(loc[:-3])}, not of its {loc[-3]}: write it above "
+                f"its first [[{header}]] (every key after a table's header is that table's)")
+    near = nearest_key(loc)
+    return f"unknown key (did you mean {near}?)" if near else "unknown key (typo?)"
+
+
 def _describe(err: dict) -> str:
     t = err.get("type", "")
     if t == "extra_forbidden":
-        return "unknown key (typo?)"
+        return _unknown_key(tuple(err.get("loc", ())))
     if t == "missing":
         return "required key is missing"
+    if t == "list_type" and isinstance(err.get("input"), dict):  # [cameras] for [[cameras]]
+        header = ".".join(str(p) for p in err.get("loc", ()) if not isinstance(p, int))
+        return f"a list of tables: write each entry as [[{header}]], not [{header}]"
     msg = err.get("msg", "invalid").removeprefix("Value error, ")  # (pydantic's prefix for our own checks)
     if "input" in err and t not in ("missing",):
         inp = err["input"]
@@ -737,6 +809,9 @@ def _describe(err: dict) -> str:
 
 
 Problem = tuple[str, int | None, str, str]
+
+#: what pydantic's error locations of a union's branches (``device: str | int``) stand for
+_UNION_BRANCH = {"str": "a string", "int": "an integer", "float": "a number", "bool": "true or false"}
 
 
 def _dotted(loc: tuple) -> str:
@@ -793,8 +868,16 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     try:
         cfg = Config.model_validate(data)
     except ValidationError as e:
+        union: dict[tuple, tuple[list[str], Any]] = {}  # a value of neither type of a union (device = [0])
         for err in e.errors():
-            probs.add(tuple(err["loc"]), _describe(err))
+            loc = tuple(err["loc"])
+            if len(loc) > 1 and loc[-1] in _UNION_BRANCH and err.get("type", "").endswith("_type"):
+                union.setdefault(loc[:-1], ([], err.get("input")))[0].append(_UNION_BRANCH[loc[-1]])
+            else:
+                probs.add(loc, _describe(err))
+        for loc, (kinds, inp) in union.items():
+            got = "" if isinstance(inp, dict | list) and len(repr(inp)) > 60 else f" (got {inp!r})"
+            probs.add(loc, f"Input should be {' or '.join(kinds)}{got}")
     if check_files is None:
         check_files = Path(file).is_file()
     base = Config(source=file)
@@ -803,7 +886,8 @@ def validate_dict(data: dict[str, Any], file: str = "<config>", text: str | None
     body = _check_body(_valid(FittingConfig, data.get("fitting")), base, probs, check_files)
     if check_files:
         _check_rig(_valid(RigConfig, data.get("rig")), base, probs, [c.name for c in cams])
-        _check_recording(_valid(RecordingConfig, data.get("recording")), base, probs)
+        _check_recording(_valid(RecordingConfig, data.get("recording")), base, probs,
+                         _valid(RefineConfig, data.get("refine")))
     outs = _check_outputs(data, base, probs, check_files, user_keys)
     if probs.items or cfg is None:
         items = sorted(probs.items, key=lambda p: (p[1] is None, p[1] or 0))
@@ -890,16 +974,24 @@ def _check_rig(r: RigConfig | None, base: Config, probs: _Problems, names: list[
 
 
 def _dir_problem(d: Path) -> str | None:
-    """Why new files cannot be written into folder ``d`` (nothing made there), or None."""
+    """Why new files cannot be written into folder ``d`` (nothing made there), or None. A full
+    disk is not the config's problem: the daemon starts, and its writers report and retry."""
     from mocapd.daemon.writable import write_problem
 
-    why = write_problem(d, create=False)
+    why = write_problem(d, create=False, full_ok=True)
     return None if why is None else f"cannot make or write folder {d}: {why}"
 
 
-def _check_recording(r: RecordingConfig | None, base: Config, probs: _Problems) -> None:
-    if r is not None and r.enabled and (why := _dir_problem(_resolve(base, r.dir))):
+def _check_recording(r: RecordingConfig | None, base: Config, probs: _Problems,
+                     refine: RefineConfig | None = None) -> None:
+    """``recording.dir`` when recording, and ``refine.queue_dir`` when its recordings are queued
+    (``queue_refine``: each failed to queue, at stop or reload): folders that can be written."""
+    if r is None or not r.enabled:
+        return
+    if why := _dir_problem(_resolve(base, r.dir)):
         probs.add(("recording", "dir"), why)
+    if r.queue_refine and refine is not None and (why := _dir_problem(_resolve(base, refine.queue_dir))):
+        probs.add(("refine", "queue_dir"), why)
 
 
 #: camera kinds that read a path, and what it must be
@@ -1027,6 +1119,9 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
             if check_files and o.enabled:
                 _check_dbc(o, ("outputs", i), probs)
         out.append(o)
+        if check_files and o.enabled and o.estop_input and o.estop_input_mode == "exists":
+            if why := _estop_file_problem(Path(o.estop_input)):
+                probs.add(("outputs", i, "estop_input"), why)
         if check_files and o.enabled and o.kind in HARDWARE_KINDS and len(probs.items) == n0:
             from mocapd.drivers.outputs.hardware import make_driver
             from mocapd.drivers.outputs.retarget import Retargeter
@@ -1036,11 +1131,44 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
                 Retargeter(o.channels)
             except (MocapError, ValueError, ArithmeticError) as e:
                 probs.add(("outputs", i), str(e))
-    _check_file_outputs(data, base, probs)
+    _check_file_outputs(data, base, probs, check_files)
     _check_shared_links(data, base, probs)
     _check_output_names(data, probs)
     _check_tcp_ports(data, probs)
     return out
+
+
+_ESTOP_WHERE = ("give a path in a folder this daemon sees (under the shipped unit e.g. /run/mocapd/ESTOP: "
+                "its /tmp is its own and /home is hidden)")
+
+
+def _estop_file_problem(p: Path) -> str | None:
+    """Why an ``exists``-mode e-stop input file could never be seen by this process (a folder
+    on its path is a file, or cannot be looked into: the shipped unit's ProtectHome hides
+    /home from its user), or None. (The sink reads the path as given.)"""
+    why = _unreadable(p)
+    if why is None and p.parent.exists() and not p.parent.is_dir():
+        why = f"{p.parent} is not a folder"
+    if why is None:
+        return None
+    return f"{why}: an e-stop input file there could never trip the e-stop (estop_input_mode = \"exists\"); {_ESTOP_WHERE}"
+
+
+def estop_folder_note(cfg: Config) -> str | None:
+    """An ``exists``-mode e-stop input whose folder does not exist (yet): it cannot trip the
+    e-stop until the folder is made (a note of check-config and the daemon's start), or None."""
+    for i, o in enumerate(cfg.outputs):
+        if o.enabled and o.estop_input and o.estop_input_mode == "exists":
+            d = Path(o.estop_input).parent
+            try:
+                there = d.is_dir()
+            except OSError:
+                continue  # (refused at load)
+            if not there:
+                return (f"outputs[{i}] ({o.sink_name!r}).estop_input {o.estop_input}: folder {d} does not exist "
+                        "(yet): this e-stop input cannot trip the e-stop until it does (under the shipped unit "
+                        "/run/mocapd exists while the service runs; its /tmp is its own and /home is hidden)")
+    return None
 
 
 def numbered_name(name: str, taken) -> str:
@@ -1117,14 +1245,19 @@ def _check_tcp_ports(data: dict, probs: _Problems) -> None:
         seen.append((host, port, loc, what))
 
 
-def _check_file_outputs(data: dict, base: Config, probs: _Problems) -> None:
-    """Two enabled file outputs (bvh, amass) on one path would fight over one take."""
+def _check_file_outputs(data: dict, base: Config, probs: _Problems, check_files: bool = False) -> None:
+    """Two enabled file outputs (bvh, amass) on one path would fight over one take; with
+    ``check_files`` each one's folder must be writable, as ``recording.dir`` must (the sink
+    retried its open for ever and every take was lost: a relative path under the shipped
+    unit lies in the read-only /etc/mocapd)."""
     seen: dict[Path, int] = {}
     for i, raw in enumerate(_entries(data, "outputs")):
         o = _valid(OutputConfig, raw)
         if o is None or not o.enabled or o.kind not in FILE_OUTPUT_KINDS or not o.path:
             continue
         p = output_file(o, base.outputs_dir()).resolve()
+        if check_files and (why := _dir_problem(p.parent)):
+            probs.add(("outputs", i, "path"), why)
         if p in seen:
             probs.add(("outputs", i, "path"), f"{p} is also outputs[{seen[p]}].path: two file outputs "
                       "cannot write one take (give each its own path)")  # fmt: skip
@@ -1303,8 +1436,8 @@ def short_wait_note(cfg: Config) -> str | None:
 
 def live_notes(cfg: Config) -> list[str]:
     """What check-config and the daemon's start say of a valid config that is not what a live
-    rig wants (:func:`free_running_note`, :func:`short_wait_note`)."""
-    return [n for n in (free_running_note(cfg), short_wait_note(cfg)) if n]
+    rig wants (:func:`free_running_note`, :func:`short_wait_note`, :func:`estop_folder_note`)."""
+    return [n for n in (free_running_note(cfg), short_wait_note(cfg), estop_folder_note(cfg)) if n]
 
 
 def free_running_note(cfg: Config) -> str | None:

@@ -47,7 +47,7 @@ import numpy as np
 
 from mocapd.daemon.config import CameraConfig, Config, live_notes
 from mocapd.daemon.control import PERSON_ACTIONS
-from mocapd.daemon.errors import ConfigError, DeviceError, MocapError
+from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, RecordingError
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
 from mocapd.fitting import rotations as rot
@@ -329,6 +329,7 @@ class _RecorderThread:
         self.drops = 0
         self.errors = 0
         self.written = 0
+        self.failing: str | None = None  # the latest write's error while writes fail (STATUS=)
         self._t = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._t.start()
 
@@ -358,8 +359,10 @@ class _RecorderThread:
             try:
                 getattr(self.rec, kind)(*args)
                 self.written += 1
+                self.failing = None
             except Exception as e:  # a failing recorder must not stop capture
                 self.errors += 1
+                self.failing = str(e)
                 _stage_error("recording", e)
 
     def close(self, timeout: float) -> bool:
@@ -851,6 +854,9 @@ class Pipeline:
         self._done = threading.Event()
         self._lock = threading.Lock()
         self._last_frame_mono = 0.0
+        self._first_frame_mono = 0.0  # (processing_stalled: the wait for a first set counts from it)
+        self._last_result_mono = 0.0  # when the latest frame set came through the fit stage
+        self.recording_failed: str | None = None  # why the daemon's recording could not start
         self._recorder: _RecorderThread | None = None
         self._fanout = None
         self._sinks: list = []
@@ -1099,7 +1105,16 @@ class Pipeline:
         self._fanout = self.comp.make_fanout(self._sinks)
         self._fanout.start()
         if c.recording.enabled or self.recording_path is not None:
-            self._start_recorder()
+            try:
+                self._start_recorder()
+            except (OSError, RecordingError) as e:
+                if self.recording_path is not None:  # an explicit recording: its command fails
+                    raise
+                # the daemon's recording is one output among others (a full disk at start or
+                # at a reload ended the daemon, its outputs with it): reported, the rest runs
+                self.recording_failed = str(e)
+                log.error("recording: cannot start (%s): capture and outputs run on without it; it is "
+                          "tried again at the next reload or restart", e)
         self._dispatch.start()
         self._warm_up()
         for w in self.workers.values():
@@ -1154,6 +1169,8 @@ class Pipeline:
     def _frame_arrived(self) -> None:
         with self._lock:
             self._last_frame_mono = time.monotonic()
+            if not self._first_frame_mono:
+                self._first_frame_mono = self._last_frame_mono
         self._first_frame.set()
 
     def wait_first_frame(self, timeout: float | None = None) -> bool:
@@ -1167,6 +1184,17 @@ class Pipeline:
         """True when some camera delivered a frame in the last ``within_s``."""
         with self._lock:
             return self._last_frame_mono > 0 and time.monotonic() - self._last_frame_mono < within_s
+
+    def processing_stalled(self, limit_s: float) -> float | None:
+        """How long no frame set came through the fit stage while frames arrive, when that is
+        more than ``limit_s`` (a stage hangs: every set comes through, a view without a
+        person too), else None."""
+        with self._lock:
+            ref = max(self._last_result_mono, self._first_frame_mono)
+            now = time.monotonic()
+            if ref <= 0 or now - self._last_frame_mono >= limit_s or now - ref <= limit_s:
+                return None
+            return now - ref
 
     # lossless multi-view: a camera's source may not run further ahead of the
     # others than this (its frames would pile up in the grouper)
@@ -2013,6 +2041,7 @@ class Pipeline:
                 if self._recorder is not None:
                     self._recorder.put("write_pose", out)
             self.results += 1
+            self._last_result_mono = time.monotonic()
             if self.on_result is not None:
                 self._call_on_result(FrameResult(item.seq, item.timestamp_ns, item.views, kp3d, out, state,
                                            dict(item.trace.stages_ms), e2e_ms))
@@ -2222,7 +2251,8 @@ class Pipeline:
         return self.metrics.rates[stage].rate()
 
     def status_line(self) -> str:
-        """Short STATUS= text: fps and tracking state."""
+        """Short STATUS= text: fps and tracking state, the outputs not connected and a recording
+        whose writes fail."""
         st = self.tracking.state or "no person"
         cams = sum(1 for w in self.workers.values() if w.up)
         line = (f"{self.fps('publish'):.1f} poses/s, {st}, {self.tracking.ratio * 100:.0f}% tracked, "
@@ -2230,6 +2260,13 @@ class Pipeline:
         ready = getattr(self.fitter, "wait_compiled", None)
         if getattr(self.fitter, "path", None) == "numpy" and not (ready is not None and ready(0)):
             line += ", fitting kernels compiling (numpy path)"  # (once compiled, the next fit switches)
+        down = [s.name for s in getattr(self._fanout, "sinks", ()) if getattr(s, "connected", True) is False]
+        if down:  # (a servo controller unplugged, a port taken: reported and retried)
+            line += f", outputs not connected: {', '.join(down)}"
+        rec = self._recorder
+        failing = rec.failing if rec is not None else getattr(self, "recording_failed", None)
+        if failing:  # (a full disk: the log says more)
+            line += f", recording failing ({failing})"
         return line
 
 

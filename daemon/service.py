@@ -24,7 +24,8 @@ The service follows the sinks' latch whatever tripped it (an ``estop_input`` too
 sd_notify: ``READY=1`` only once a camera delivered a first good frame,
 ``STATUS=`` every ``daemon.status_interval_s`` and at once when the e-stop latches
 or clears (``E-STOP LATCHED (<reason>)`` while it holds), ``WATCHDOG=1`` every half
-``WATCHDOG_USEC`` but only while frames arrive, ``STOPPING=1`` on shutdown.
+``WATCHDOG_USEC`` but only while frames arrive and frame sets come through the stages (a hung
+stage stops the pings: :meth:`Pipeline.processing_stalled`), ``STOPPING=1`` on shutdown.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ from pathlib import Path
 from mocapd.daemon import logsetup
 from mocapd.daemon.config import Config, load_config
 from mocapd.daemon.control import METRICS_URL_NAME
-from mocapd.daemon.errors import ConfigError, MocapError
+from mocapd.daemon.errors import ConfigError, MocapError, format_problem
 from mocapd.daemon.notify import Notifier
 from mocapd.daemon.pipeline import Components, Pipeline, default_components
 
@@ -56,6 +57,9 @@ LOG_STATUS_EVERY_S = 60.0
 #: how often the main loop looks at the sinks' latch (an e-stop input trips it on a sink's
 #: thread): the preview page and STATUS= follow within this
 ESTOP_POLL_S = 0.1
+#: without a systemd watchdog: frames that arrive while no frame set comes through the stages for
+#: this long is reported as a hung stage (with one, its limit, WatchdogSec, is used)
+STALL_S = 30.0
 
 #: a metrics or preview endpoint that cannot listen is tried again after this, the wait doubling
 #: up to ENDPOINT_RETRY_MAX_S (a device fault's rule: reported, retried, never fatal)
@@ -198,6 +202,26 @@ def _hardware_outputs(cfg) -> list[str]:
     return [o.sink_name for o in cfg.outputs if o.enabled and o.kind in HARDWARE_KINDS]
 
 
+def _service_beside(cfg) -> str | None:
+    """Why this daemon must not start beside the running system service, or None: its config
+    drives hardware, no runtime folder was named on purpose (``MOCAPD_RUNTIME_DIR``,
+    ``RUNTIME_DIRECTORY``) and the service's socket (``/run/mocapd/control.sock``) is live.
+    An operator's ``mocapd run -c /etc/mocapd/mocapd.toml`` in a shell got a socket of its own,
+    so the one-daemon-per-socket rule let it start, and two daemons drove one rig."""
+    from mocapd.daemon import control
+
+    hw = _hardware_outputs(cfg)
+    if not hw or any(os.environ.get(v) for v in ("MOCAPD_RUNTIME_DIR", "RUNTIME_DIRECTORY")):
+        return None
+    svc = control.SERVICE_SOCKET
+    if control.socket_path() == svc or control._probe(svc)[0] != "alive":
+        return None
+    return (f"the system service (its control socket {svc}) already runs, and this config drives hardware "
+            f"({', '.join(hw)}): two daemons would drive the same actuators and `mocapd estop` would stop one; "
+            "refusing to start (stop it: systemctl stop mocapd; or set MOCAPD_RUNTIME_DIR to run a second "
+            "daemon on purpose, on other hardware)")
+
+
 class _PipelineProxy:
     """What the control socket talks to: always the current pipeline (reloads replace it)."""
 
@@ -272,6 +296,8 @@ class Service:
         self.ready_sent = False
         self.reloads = 0
         self.reload_failures = 0
+        self.reload_refused: str | None = None  # why the config file on disk was refused at reload
+        self._stall_logged = False  # a hung stage was reported (processing_stalled)
         self._interrupts = 0
         self._wake_r: socket.socket | None = None
         self._wake_w: socket.socket | None = None
@@ -364,6 +390,10 @@ class Service:
             line += f", E-STOP LATCHED{f' ({why})' if why else ''}"
         for down in list(self.endpoints_down.values()):
             line += f", {down.note}"
+        if self._stall_logged:
+            line += ", processing stalled (a stage hangs)"
+        if self.reload_refused:
+            line += f", running the previous config (reload refused: {self.reload_refused})"
         return line
 
     def _components_for_build(self) -> Components:
@@ -530,6 +560,8 @@ class Service:
         is a folder someone else could write (UnsafeRuntimeDir: a socket there can be replaced)."""
         from mocapd.daemon.control import ControlRefused, start_control
 
+        if why := _service_beside(self.cfg):
+            raise ControlRefused(why)
         px = _PipelineProxy(self)
         try:
             self.control = start_control(px, on_estop=lambda: self.request_estop("mocapd estop"),
@@ -646,7 +678,18 @@ class Service:
                 self.ready_sent = True
                 self.notify.ready(self._status_line())
                 log.info("first frame: ready")
-            if wd and now >= next_wd and p.frames_flowing(wd):
+            stalled = p.processing_stalled(2 * wd if wd else STALL_S)
+            if stalled is not None and not self._stall_logged:
+                self._stall_logged = True
+                log.error("no frame set came through perception, fusion and fitting for %.0f s while the cameras "
+                          "deliver frames: a stage hangs%s", stalled,
+                          "; the watchdog pings stop (systemd restarts the daemon)" if wd else "")
+                next_status = now
+            elif stalled is None and self._stall_logged:
+                self._stall_logged = False
+                log.warning("frame sets come through again")
+                next_status = now
+            if wd and now >= next_wd and p.frames_flowing(wd) and stalled is None:
                 # (a ping that is due while no frame flows, e.g. just after a reload, is tried
                 # again at the next wake, not an interval later: the gap never exceeds the
                 # watchdog's limit while the pipeline works)
@@ -675,16 +718,17 @@ class Service:
         try:
             new = load_config(self.config_path, check_files=True)
         except ConfigError as e:
-            self.reload_failures += 1
             log.error("reload refused, keeping the running config:\n%s", e)
-            self.notify.status(f"reload refused: {str(e).splitlines()[0]}")
+            probs = e.problems
+            self._refuse_reload(format_problem(*probs[0]) + (
+                f" (and {len(probs) - 1} more problem{'s' if len(probs) > 2 else ''})" if len(probs) > 1 else "")
+                if probs else str(e).splitlines()[0])
             return False
         hw = _hardware_outputs(new)
         if hw and self.control is None:
-            self.reload_failures += 1
             log.error("reload refused, keeping the running config: it adds hardware (%s), and this "
                       "daemon serves no control socket (`mocapd estop` could not stop it)", ", ".join(hw))
-            self.notify.status("reload refused: hardware without a control socket")
+            self._refuse_reload(f"{new.source}: hardware ({', '.join(hw)}) without a control socket")
             return False
         log.info("reloading config %s", new.source)
         for sec in ("metrics", "preview"):
@@ -700,14 +744,23 @@ class Service:
             self.pipeline = self._build(new)
             self.cfg = new
         except MocapError as e:
-            self.reload_failures += 1
             log.error("reload failed (%s): restarting with the previous config", e)
+            self._refuse_reload(f"its pipeline did not start: {e}")
             self.pipeline = self._build(self.cfg)
             release_freed_memory()
             return False
         release_freed_memory()  # the replaced pipeline's memory, back to the OS
         self.reloads += 1
+        self.reload_refused = None
         return True
+
+    def _refuse_reload(self, why: str) -> None:
+        """A reload refused (the old config runs on): STATUS= says why at once, and every later
+        STATUS= line (and the control socket's status reply, ``mocapd estop --status --json``)
+        says so until a reload takes."""
+        self.reload_failures += 1
+        self.reload_refused = why
+        self.notify.status(f"reload refused, running the previous config: {why}")
 
     def _teardown_pipeline(self, force: bool) -> bool:
         if self.pipeline is None:
@@ -751,7 +804,8 @@ class Service:
             self.preview = None
         self.notify.close()
         self._unfreeze()
-        log.info("stopped in %.2f s%s", time.monotonic() - t0, "" if ok else " (not everything finished in time)")
+        log.log(logging.INFO if ok else logging.WARNING, "stopped in %.2f s%s", time.monotonic() - t0,
+                "" if ok else ", not everything stopped cleanly (see above)")
         return ok
 
     def _unfreeze(self) -> None:

@@ -335,8 +335,16 @@ class McapRecorder:
             self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
         except OSError as e:
             raise RecordingError(f"cannot create recording {self.path}: {e}") from e
-        self._w = Writer(self._f, chunk_size=self.cfg.chunk_bytes, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="mocapd")
+        try:
+            self._w = Writer(self._f, chunk_size=self.cfg.chunk_bytes, compression=CompressionType.ZSTD)
+            self._w.start(profile="", library="mocapd")
+            self._f.flush()  # (the header on disk: a full disk is the recording's fault, named, at once)
+        except OSError as e:
+            try:
+                self._f.close()
+            except OSError:
+                pass
+            raise RecordingError(f"cannot create recording {self.path}: {e}") from e
         self.start_monotonic_ns: int | None = None if start_ns is None else int(start_ns)
         self._extra_meta = dict(metadata or {})
         self._meta_written = False
@@ -349,6 +357,7 @@ class McapRecorder:
         self.counts: Counter = Counter()
         self._lock = threading.Lock()
         self._pending_since: float | None = None
+        self._flush_failures = 0  # the flusher's refused flushes in a row (_flush_loop)
         self._closed = False
         self._stop = threading.Event()
         self._w.flush()
@@ -438,6 +447,9 @@ class McapRecorder:
     def _flush_locked(self) -> None:
         self._w.flush()
         self._pending_since = None
+        if self._flush_failures:  # (the flusher's refusals were logged: say that it ended)
+            log.warning("recording %s: flushes again (after %d refused)", self.path, self._flush_failures)
+            self._flush_failures = 0
 
     @staticmethod
     def _flush_loop(ref, stop: threading.Event, period: float) -> None:
@@ -453,7 +465,14 @@ class McapRecorder:
                     try:
                         self._flush_locked()
                     except OSError as e:  # reported on the next write / close
-                        log.error("recording %s: flush failed: %s", self.path, e)
+                        # (tried again every tick: the first refusal and every 100th are logged,
+                        # not 8 a second into a journal on the full disk)
+                        self._flush_failures += 1
+                        if self._flush_failures == 1:
+                            log.error("recording %s: flush failed: %s (retried)", self.path, e)
+                        elif self._flush_failures % 100 == 0:
+                            log.error("recording %s: %d flushes refused so far, latest: %s", self.path,
+                                      self._flush_failures, e)
             del self
 
     # ------------------------------------------------------------- public

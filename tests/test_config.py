@@ -63,6 +63,26 @@ def test_misspelled_key_names_key_and_line(tmp_path):
     assert file == str(p) and line == 11 and key == "cameras[1].fsp" and "unknown key" in msg
 
 
+@pytest.mark.parametrize("text,key,msg", [
+    ('[[cameras]]\nname = "a"\nkind = "v4l2"\nfsp = 30\n', "cameras[0].fsp", "unknown key (did you mean fps?)"),
+    ('[daemon]\nstatus_intervall_s = 3\n', "daemon.status_intervall_s",
+     "unknown key (did you mean status_interval_s?)"),
+    ('[camera]\nname = "a"\n', "camera", "unknown key (did you mean cameras?)"),
+    ('[[outputs]]\nkind = "maestro"\nport = "loop://"\n[[outputs.channels]]\nname = "e"\nindex = 0\n'
+     'joint = "l_elbow"\nangle = "euler_y"\nmaxspeed = 3\n', "outputs[0].channels[0].maxspeed",
+     "unknown key (did you mean max_speed?)"),
+    ('[filter]\nwobble = 1\n', "filter.wobble", "unknown key (typo?)"),
+])
+def test_an_unknown_key_names_the_nearest_key(tmp_path, text, key, msg):
+    """A typo'd key said "unknown key (typo?)": the key it was meant as is named when one is
+    near (a user reads which spelling the file wants without opening config/default.toml)."""
+    p = tmp_path / "c.toml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert (key, msg) in [(k, m) for _f, _line, k, m in ei.value.problems], ei.value.problems
+
+
 def test_every_problem_is_reported(tmp_path):
     p = write(tmp_path, """\
         [fitting]
@@ -205,6 +225,48 @@ def test_key_lines_count_a_nested_array_per_parent_element(tmp_path):
     assert lines[("outputs", 0, "channels", 1, "name")] == 6
     assert lines[("outputs", 1, "channels", 0)] == 9 and lines[("outputs", 1, "channels", 0, "max")] == 10
     assert ("outputs", 0, "channels", 2) not in lines
+
+
+def test_a_misspelled_array_of_tables_names_its_line(tmp_path):
+    """`[[camera]]` for `[[cameras]]` was reported without a line ("c.toml: camera: unknown
+    key"): the array is found at its first header; `[cameras]` (a table, not an array of
+    tables) says to write [[cameras]]."""
+    assert key_lines('a = 1\n[[arr]]\nk = 1\n[[arr]]\nk = 2\n')[("arr",)] == 2
+    p = write(tmp_path, 'x = 1\n[[camera]]\nname = "a"\nkind = "v4l2"\n[[camera]]\nname = "b"\n')
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert (2, "camera", "unknown key (did you mean cameras?)") in [(n, k, m) for _f, n, k, m in ei.value.problems]
+    p = write(tmp_path, '[cameras]\nname = "a"\nkind = "v4l2"\n[outputs]\nkind = "vmc"\n')
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    got = [(n, k, m) for _f, n, k, m in ei.value.problems]
+    assert (1, "cameras", "a list of tables: write each entry as [[cameras]], not [cameras]") in got, got
+    assert (4, "outputs", "a list of tables: write each entry as [[outputs]], not [outputs]") in got, got
+
+
+def test_a_value_of_neither_type_of_a_union_is_one_problem(tmp_path):
+    """`device = [0]` was two problems under keys no file has: cameras[0].device.str "should be
+    a valid string" and cameras[0].device.int "should be a valid integer"."""
+    p = write(tmp_path, '[[cameras]]\nname = "a"\nkind = "v4l2"\ndevice = [0]\n')
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert [(n, k, m) for _f, n, k, m in ei.value.problems] == [
+        (4, "cameras[0].device", "Input should be a string or an integer (got [0])")]
+
+
+def test_an_output_key_after_its_channels_says_where_it_belongs(tmp_path):
+    """TOML puts every key after a [[outputs.channels]] header into that channel: an output's
+    own key appended at the end of its block (estop_input, rate_hz) was "unknown key (typo?)"."""
+    p = write(tmp_path, '[[cameras]]\nname = "a"\nkind = "fake"\n[[outputs]]\nkind = "maestro"\nport = "loop://"\n'
+                        '[[outputs.channels]]\nname = "e"\nindex = 0\njoint = "l_elbow"\nangle = "euler_y"\n'
+                        'unit = "us"\noffset = 1500.0\nneutral = 1500.0\nmin = 1000.0\nmax = 2000.0\n'
+                        'max_speed = 1500.0\nestop_input = "/run/mocapd/ESTOP"\n')
+    with pytest.raises(ConfigError) as ei:
+        load_config(p)
+    assert [(n, k, m) for _f, n, k, m in ei.value.problems] == [
+        (18, "outputs[0].channels[0].estop_input", "unknown key: estop_input is a key of outputs[0], not of its "
+         "channels: write it above its first [[outputs.channels]] (every key after a table's header is that "
+         "table's)")]
 
 
 def test_check_config_cli(tmp_path):

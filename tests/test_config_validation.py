@@ -2,6 +2,7 @@
 file:line:key; check-config never says "ok" to a config that ``mocapd run`` then refuses or
 crashes on."""
 
+import os
 import textwrap
 from pathlib import Path
 
@@ -254,6 +255,116 @@ def test_recording_dir_must_be_writable_when_recording(tmp_path):
     cfg = load_config(write(tmp_path, CAMERA + '[recording]\nenabled = true\ndir = "new/rec"\n'))
     assert cfg.resolve_path(cfg.recording.dir) == tmp_path / "new" / "rec"
     assert not (tmp_path / "new").exists() and [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+@pytest.mark.parametrize("section,key,value", [
+    ("cameras", "path", '"$HOME/videos/cam0.mp4"'),
+    ("recording", "dir", '"${STATE_DIRECTORY}/recordings"'),
+    ("refine", "queue_dir", '"$XDG_STATE_HOME/mocapd"'),
+    ("rig", "calibration", '"${CONFIGURATION_DIRECTORY}/calib.toml"'),
+    ("fitting", "body", '"$MODELS/smpl.npz"'),
+])
+def test_an_environment_variable_in_a_path_is_refused_naming_it(tmp_path, section, key, value):
+    """Nothing expands $VAR in a config path: "${STATE_DIRECTORY}/recordings" passed
+    check-config and the daemon recorded into a folder named "${STATE_DIRECTORY}" beside the
+    config (under the shipped unit: refused, read-only). It is named, with what to write."""
+    camera = '[[cameras]]\nname = "cam0"\nkind = "video"\n'
+    text, (line, dotted) = one_key(section, key, value, camera=camera)
+    if section != "cameras":
+        text = camera + 'path = "cam0.mp4"\n' + text.removeprefix(CAMERA)
+        line += 1
+        (tmp_path / "cam0.mp4").write_bytes(b"x")
+    found = [(n, k, m) for n, k, m in problems(write(tmp_path, text)) if k == dotted]
+    assert found and found[0][0] == line, found
+    var = value.strip('"').split("/")[0]
+    assert f"environment variables are not expanded ({var})" in found[0][2]
+    assert not any(p.name.startswith("$") for p in tmp_path.iterdir())
+
+
+def test_an_environment_variable_in_an_output_path_is_refused(tmp_path):
+    text = CAMERA + '[[outputs]]\nkind = "amass"\npath = "$HOME/take.npz"\n'
+    ((line, k, msg),) = problems(write(tmp_path, text))
+    assert (line, k) == (6, "outputs[0].path") and "environment variables are not expanded ($HOME)" in msg
+    # a $ that names no variable is a file name like any other
+    load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "amass"\npath = "take$1.npz"\n'))
+
+
+def test_an_estop_input_file_that_could_never_appear_is_refused_or_noted(tmp_path, capsys):
+    """``estop_input_mode = "exists"`` trips when the file exists: one under a file, or in a
+    folder this user cannot look into (the shipped unit's ProtectHome hides /home from it), could
+    never trip it, and the daemon drove the rig with an e-stop that did nothing: refused. One in
+    a folder that does not exist yet (/run/mocapd before the service made it) is noted."""
+    hw = CAMERA + '[[outputs]]\nkind = "maestro"\nname = "arm"\nport = "loop://"\nestop_input = "{p}"\n{mode}' + channel()
+    ((line, k, msg),) = problems(write(tmp_path, hw.format(p=tmp_path / "c.toml" / "estop", mode="")))
+    assert (line, k) == (8, "outputs[0].estop_input") and "is not a folder" in msg and "could never trip" in msg
+    (tmp_path / "shut").mkdir(mode=0o700)
+    if os.geteuid() != 0:  # (root looks into any folder)
+        (tmp_path / "shut").chmod(0)
+        ((_line, k, msg),) = problems(write(tmp_path, hw.format(p=tmp_path / "shut" / "estop", mode="")))
+        (tmp_path / "shut").chmod(0o700)
+        assert k == "outputs[0].estop_input" and "Permission denied" in msg
+    p = write(tmp_path, hw.format(p=tmp_path / "gone" / "estop", mode=""))
+    assert load_config(p).outputs[0].estop_input == str(tmp_path / "gone" / "estop")
+    rc, out = check_config(capsys, p)
+    assert rc == 0 and f"note: outputs[0] ('arm').estop_input {tmp_path / 'gone' / 'estop'}: folder " in out
+    assert "cannot trip the e-stop until it does" in out
+    rc, out = check_config(capsys, write(tmp_path, hw.format(p=tmp_path / "estop", mode="")))
+    assert rc == 0 and "note" not in out
+    # a GPIO value file that cannot be read trips the e-stop (fail safe): not refused, no note
+    rc, out = check_config(capsys, write(tmp_path, hw.format(p=tmp_path / "gone" / "value",
+                                                             mode='estop_input_mode = "high"\n')))
+    assert rc == 0 and "note" not in out
+
+
+def test_refine_queue_dir_must_be_writable_when_recordings_are_queued(tmp_path):
+    """recording.queue_refine with a queue folder that cannot be written: every finished
+    recording failed to queue at stop or reload, logged only then (under the shipped unit a
+    relative refine.queue_dir lies in the read-only /etc/mocapd)."""
+    rec = CAMERA + '[recording]\nenabled = true\ndir = "rec"\nqueue_refine = true\n[refine]\nqueue_dir = "{q}"\n'
+    ((line, k, msg),) = problems(write(tmp_path, rec.format(q="/proc/nope/q")))
+    assert (line, k) == (9, "refine.queue_dir") and "cannot make or write folder" in msg
+    load_config(write(tmp_path, rec.format(q="new/q")))  # (made when the first job is queued)
+    load_config(write(tmp_path, rec.replace("queue_refine = true", "queue_refine = false").format(q="/proc/nope/q")))
+
+
+def test_a_full_disk_is_no_config_problem(tmp_path, monkeypatch):
+    """The folder checks are for mistakes of the config (a read-only place, no folder, no
+    permission): on a full disk the service refused to start at all, its outputs and motors
+    with it, where a disk that fills while it runs is a fault reported and retried (the take
+    waits in memory). A folder that cannot be written for want of space passes."""
+    import errno
+    import tempfile
+
+    def refused(err):
+        def mkdtemp(*_a, **_k):
+            raise OSError(err, os.strerror(err))
+        return mkdtemp
+
+    text = (CAMERA + '[recording]\nenabled = true\ndir = "rec"\nqueue_refine = true\n'
+            '[[outputs]]\nkind = "amass"\npath = "takes/t.npz"\n')
+    for err in (errno.ENOSPC, errno.EDQUOT):
+        monkeypatch.setattr(tempfile, "mkdtemp", refused(err))
+        load_config(write(tmp_path, text))
+    monkeypatch.setattr(tempfile, "mkdtemp", refused(errno.EROFS))
+    assert {k for _n, k, _m in problems(write(tmp_path, text))} == {"recording.dir", "refine.queue_dir", "outputs[0].path"}
+
+
+def test_file_output_folder_must_be_writable(tmp_path):
+    """A bvh / amass output whose folder cannot be written is refused naming its path (run,
+    its reload, check-config), as recording.dir is: under the shipped unit a relative path lies
+    in /etc/mocapd (ProtectSystem=strict: read-only), and the daemon ran, retried the open
+    and lost every take while check-config said ok."""
+    (tmp_path / "afile").write_text("")
+    for kind, path, why in (("amass", "/proc/nope/take.npz", "/proc"), ("bvh", "afile/b.bvh", "not a folder")):
+        text = CAMERA + f'[[outputs]]\nkind = "{kind}"\npath = "{path}"\n'
+        ((line, k, msg),) = problems(write(tmp_path, text))
+        assert (line, k) == (6, "outputs[0].path") and why in msg and "cannot make or write folder" in msg
+        # the verbs that read a section or two do not look; a disabled output is not checked
+        _load_config(write(tmp_path, text))
+        load_config(write(tmp_path, text + "enabled = false\n"))
+    # a folder still to be made is fine (nothing is left behind)
+    cfg = load_config(write(tmp_path, CAMERA + '[[outputs]]\nkind = "amass"\npath = "takes/new/t.npz"\n'))
+    assert cfg.outputs[0].path == "takes/new/t.npz" and not (tmp_path / "takes").exists()
 
 
 @pytest.mark.parametrize("kind,path,why", [

@@ -152,6 +152,76 @@ def test_notifier_abstract_socket_and_watchdog_interval():
         lis.close()
 
 
+def test_the_watchdog_stops_pinging_while_a_stage_hangs(tmp_path, caplog):
+    """WATCHDOG=1 went out whenever a camera delivered frames: a fitter (or perception, fusion)
+    that hung for good left a daemon that published nothing and that systemd's watchdog never
+    restarted. Every frame set comes through the fit stage (a view without a person too), so
+    frames that arrive while no set comes through for WatchdogSec is a hang: the pings stop
+    (systemd restarts the daemon), the log and STATUS= say so; they go on once sets come again."""
+    class HangingFitter(FakeFitter):
+        def __init__(self):
+            super().__init__()
+            self.hang, self.release = threading.Event(), threading.Event()
+
+        def fit(self, kp, cameras=None):
+            if self.hang.is_set():
+                self.release.wait(10)
+            return super().fit(kp, cameras)
+
+    sock = str(tmp_path / "n.sock")
+    lis = NotifyListener(sock)
+    fitter = HangingFitter()
+    svc = Service(write_cfg(tmp_path / "m.toml"), make_components(FakeRig(fps=100), [FakeSink(queue_len=10000)], fitter),
+                  Notifier(env={"NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "400000"}))  # a ping every 0.2 s
+    marks = {}
+
+    def script():
+        try:
+            assert svc.started.wait(5)
+            assert wait_until(lambda: sum("WATCHDOG=1" in m for _, m in lis.msgs) >= 3, 5)
+            marks["hang"] = time.monotonic()
+            fitter.hang.set()
+            time.sleep(1.6)
+            marks["status"] = svc._status_line()
+            marks["release"] = time.monotonic()
+            fitter.hang.clear()
+            fitter.release.set()
+            n = sum("WATCHDOG=1" in m for _, m in lis.msgs)
+            assert wait_until(lambda: sum("WATCHDOG=1" in m for _, m in lis.msgs) >= n + 3, 3)
+        finally:
+            fitter.release.set()
+            kill(signal.SIGTERM)
+
+    try:
+        _run_with(svc, script, caplog)
+    finally:
+        lis.close()
+    pings = [ts for ts, m in lis.msgs if "WATCHDOG=1" in m]
+    assert not [t for t in pings if marks["hang"] + 0.7 < t < marks["release"]], "pinged while the fitter hung"
+    assert [t for t in pings if t > marks["release"]]
+    assert "processing stalled" in marks["status"]
+    assert sum("no frame set came through" in r.getMessage() for r in caplog.records) == 1
+
+
+def test_a_status_text_is_one_line_of_the_datagram(tmp_path):
+    """sd_notify's datagram is newline-separated assignments: a STATUS= text with a newline in it
+    (an output named "arm\\nREADY=1", which STATUS= names while it is not connected; a refused
+    reload's problem quoting a file) ended the status there and sent the rest as assignments of
+    their own."""
+    sock = str(tmp_path / "n.sock")
+    lis = NotifyListener(sock)
+    try:
+        n = Notifier(env={"NOTIFY_SOCKET": sock})
+        assert n.status("reload refused: cannot load DBC x.dbc: Invalid syntax at line 3:\n  BO_ >>!<<\r\nREADY=1")
+        assert n.ready("1/2 cameras up\nWATCHDOG=1")
+        assert wait_until(lambda: len(lis.msgs) == 2, 2)
+    finally:
+        lis.close()
+    assert [m for _, m in lis.msgs] == [
+        "STATUS=reload refused: cannot load DBC x.dbc: Invalid syntax at line 3: BO_ >>!<< READY=1",
+        "READY=1\nSTATUS=1/2 cameras up WATCHDOG=1"]
+
+
 def test_daemon_notify_messages_ready_watchdog_status_stopping(tmp_path):
     sock = str(tmp_path / "notify.sock")
     lis = NotifyListener(sock)
@@ -674,7 +744,10 @@ def test_preview_page_is_served_by_the_daemon_and_fed_from_the_listeners(tmp_pat
     assert seen["status"] == 200 and "<html" in seen["html"].lower()
 
 
-def test_sigterm_finishes_within_the_shutdown_limit_even_with_a_stuck_stage(tmp_path):
+def test_sigterm_finishes_within_the_shutdown_limit_even_with_a_stuck_stage(tmp_path, caplog):
+    """(The last line said "not everything finished in time" for any stop that was not clean, a
+    recording whose close failed on a full disk within 0.8 s of 5 too: it says not cleanly, and
+    the lines above say what.)"""
     from daemon_fakes import FakeFitter
 
     sink = FakeSink()
@@ -693,8 +766,10 @@ def test_sigterm_finishes_within_the_shutdown_limit_even_with_a_stuck_stage(tmp_
     took = time.monotonic() - t_term["t"]
     t.join(5)
     assert took < 2.0 + 1.0  # daemon.shutdown_timeout_s = 2 in this config
-    assert rc == 1  # reported: not everything finished in time
+    assert rc == 1  # reported: not everything stopped cleanly
     assert sink.safe_state  # but the sinks were brought to their safe state
+    assert "did not drain in time" in caplog.text
+    assert [r.levelname for r in caplog.records if "not everything stopped cleanly (see above)" in r.getMessage()] == ["WARNING"]
 
 
 def test_finished_recording_is_queued_for_refinement(tmp_path):
@@ -844,6 +919,51 @@ def test_an_estop_input_trip_reaches_the_service_its_page_and_status(tmp_path, c
                     "refused": (True, True), "cleared": (False, False)}
 
 
+def test_a_refused_reload_names_the_key_in_status_until_a_reload_takes(tmp_path, caplog):
+    """systemd's STATUS= (what `systemctl status` shows after `systemctl reload`) named only
+    "reload refused: m.toml: 1 problem(s) in config", and an interval later nothing said that
+    the file on disk was not running. It names the first problem (file:line: key: message)
+    and says so on every STATUS= (and the control socket's status reply) until a reload takes."""
+    sock = str(tmp_path / "n.sock")
+    lis = NotifyListener(sock)
+    cfg = write_cfg(tmp_path / "m.toml")
+    rig = FakeRig(fps=100)
+    svc = Service(cfg, make_components(rig, [FakeSink(queue_len=10000)]), Notifier(env={"NOTIFY_SOCKET": sock}))
+    marks = {}
+
+    def script():
+        try:
+            assert svc.started.wait(5)
+            assert wait_until(lambda: lis.has("READY=1"), 5)
+            good = cfg.read_text()
+            cfg.write_text(good + "\n[fitting]\nitres = 3\niters = -1\n")
+            marks["bad"] = time.monotonic()
+            kill(signal.SIGHUP)
+            assert wait_until(lambda: svc.reload_failures == 1, 5)
+            time.sleep(0.5)  # several periodic lines (status_interval_s = 0.1)
+            marks["status"] = svc._status_line()
+            cfg.write_text(good)
+            marks["good"] = time.monotonic()
+            kill(signal.SIGHUP)
+            assert wait_until(lambda: svc.reloads == 1, 5)
+            assert wait_until(lambda: any(ts > marks["good"] and m.startswith("STATUS=") for ts, m in lis.msgs), 3)
+            time.sleep(0.3)
+        finally:
+            kill(signal.SIGTERM)
+
+    try:
+        _run_with(svc, script, caplog)
+    finally:
+        lis.close()
+    bad = [m for ts, m in lis.msgs if marks["bad"] < ts < marks["good"] and m.startswith("STATUS=")]
+    where = f"{cfg}:23: fitting.itres: unknown key (did you mean iters?)"
+    assert bad[0] == f"STATUS=reload refused, running the previous config: {where} (and 1 more problem)"
+    assert len(bad) > 2 and all(where in m for m in bad)
+    assert where in marks["status"]
+    after = [m for ts, m in lis.msgs if ts > marks["good"] and m.startswith("STATUS=")]
+    assert after and "refused" not in after[-1]
+
+
 def test_status_says_a_clear_at_once_and_a_refused_reload_stays_up_and_pings_survive_reloads(tmp_path, caplog):
     """STATUS= follows a cleared e-stop at once (the clear marked it shown itself, so systemd
     kept "E-STOP LATCHED" until the next periodic line); a refused reload's "reload refused"
@@ -889,6 +1009,63 @@ def test_status_says_a_clear_at_once_and_a_refused_reload_stays_up_and_pings_sur
     assert after_bad and after_bad[0].startswith("STATUS=reload refused") and len(after_bad) == 1
     pings = [ts for ts, m in lis.msgs if "WATCHDOG=1" in m and ts > marks["clear"] and ts < marks["bad"]]
     assert len(pings) >= 4 and max(np.diff(pings)) < 0.4  # never a gap at systemd's limit
+
+
+def test_a_shell_daemon_beside_the_running_service_refuses_to_drive_hardware(tmp_path, monkeypatch):
+    """`mocapd run -c /etc/mocapd/mocapd.toml` from an operator's shell while the service runs:
+    its socket is another one (the shell's runtime folder), so the one-daemon-per-socket rule
+    let it start, and two daemons drove one rig's actuators (a CAN bus takes both; `mocapd
+    estop` stopped one). With hardware in its config and no runtime folder named on purpose
+    it refuses while the system service's socket is live; MOCAPD_RUNTIME_DIR runs a second
+    daemon on purpose, and a config without hardware runs beside it."""
+    from mocapd.daemon import control as ctl
+    from mocapd.daemon.control import ControlRefused
+
+    srv = tmp_path / "srv"
+    srv.mkdir(mode=0o700)
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(srv / "control.sock"))
+    listener.listen(1)
+    monkeypatch.setattr(ctl, "SERVICE_SOCKET", srv / "control.sock")
+    monkeypatch.delenv("MOCAPD_RUNTIME_DIR")
+    monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))
+    hw = ('\n[[outputs]]\nkind = "maestro"\nname = "arm"\nport = "loop://"\n'
+          '[[outputs.channels]]\nname = "e"\nindex = 0\njoint = "l_elbow"\nangle = "euler_y"\n'
+          'unit = "us"\noffset = 1500.0\nneutral = 1500.0\nmin = 1000.0\nmax = 2000.0\nmax_speed = 1500.0\n')
+    rig = FakeRig(fps=100)
+    svc = Service(write_cfg(tmp_path / "hw.toml", extra=hw), make_components(rig), Notifier(env={}))
+    guard = threading.Timer(10.0, kill, (signal.SIGTERM,))  # a daemon that starts after all ends
+    guard.start()
+    try:
+        with pytest.raises(ControlRefused, match=r"the system service .* already runs, .*drives hardware \(arm\)"):
+            svc.run()
+    finally:
+        guard.cancel()
+        svc.should_exit = True
+        listener.close()
+    assert svc.pipeline is None and not rig.opens and svc.control is None
+    assert not (tmp_path / "xdg" / "mocapd" / "control.sock").exists()
+    # (the rule itself: a live service socket, hardware, no runtime folder named on purpose)
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.service import _service_beside
+
+    cfg_hw, cfg_plain = load_config(tmp_path / "hw.toml"), load_config(write_cfg(tmp_path / "plain.toml"))
+    listener = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    listener.bind(str(srv / "live.sock"))
+    listener.listen(1)
+    try:
+        monkeypatch.setattr(ctl, "SERVICE_SOCKET", srv / "live.sock")
+        assert _service_beside(cfg_hw) and _service_beside(cfg_plain) is None
+        monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(tmp_path / "own"))
+        assert _service_beside(cfg_hw) is None
+        monkeypatch.delenv("MOCAPD_RUNTIME_DIR")
+        monkeypatch.setattr(ctl, "SERVICE_SOCKET", srv / "control.sock")  # (closed: nobody listens)
+        assert _service_beside(cfg_hw) is None
+        monkeypatch.setattr(ctl, "SERVICE_SOCKET", tmp_path / "xdg" / "mocapd" / "control.sock")
+        assert _service_beside(cfg_hw) is None  # (the service itself: its socket is its own)
+    finally:
+        listener.close()
 
 
 def test_hardware_without_a_control_socket_is_refused(tmp_path, monkeypatch, caplog):
