@@ -918,6 +918,7 @@ class Pipeline:
         # the rig as calibrated, never changed by the frames: a frame of another size gets a
         # model adapted from it (_calibration_at), so one odd frame costs no camera its calibration
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
+        self._world_views = self._posed_views()
         # the two (camera, size) caches below are written from the source threads and the fusion:
         # replaced whole under the lock, never changed, so a reader takes the dict as it is
         self._calib_lock = threading.Lock()
@@ -1033,6 +1034,26 @@ class Pipeline:
         the rig, not of the frames: a set triangulates the views whose frames are calibrated."""
         return len(self.calibration) >= 2
 
+    def lifts_to_world(self, name: str) -> bool:
+        """Whether a view of camera ``name`` lifted alone is moved into the rig's world frame:
+        every calibrated camera of a rig (``multiview``), and a lone calibrated camera whose
+        calibration gives it a pose (its centre off the world origin: a webcam calibrated against
+        a board on the floor, one camera of a Qualisys rig), so the y-up outputs see the body on
+        the calibration's floor. A camera at the world origin holds intrinsics only
+        (``calibrate intrinsics``, an anipose file's first camera alone): that world is its own
+        frame, y down, and its poses stay in ``camera:NAME``, turned 180 degrees about x for the
+        outputs (``skeleton.to_yup``)."""
+        return name in self._world_views
+
+    def _posed_views(self) -> frozenset:
+        """The cameras of ``lifts_to_world`` (the calibration is fixed at construction)."""
+        if self.multiview:
+            return frozenset(self.calibration)
+        from mocapd.calibration.formats import COINCIDENT_M
+
+        return frozenset(n for n, cm in self.calibration.items()
+                         if float(np.linalg.norm(cm.center_world)) >= COINCIDENT_M)
+
     def add_frame_listener(self, fn: Callable) -> None:
         """``fn(Frame)`` for camera frames (latest per camera; off the capture path)."""
         self._dispatch.frame.append(fn)
@@ -1112,7 +1133,9 @@ class Pipeline:
             t.start()
             self._threads.append(t)
         log.info("pipeline started: %d camera(s) %s, %s, %d sink(s)%s", len(self.workers), list(self.workers),
-                 "multi-view (triangulation)" if self.multiview else "single view (lifting)", len(self._sinks),
+                 "multi-view (triangulation)" if self.multiview else
+                 "single view (lifting, in the calibration's world frame)" if self._world_views else
+                 "single view (lifting, in the camera's frame)", len(self._sinks),
                  ", lossless" if self.lossless else "")
         for note in [] if self.data_time else live_notes(c):
             log.warning("%s", note)
@@ -1896,15 +1919,15 @@ class Pipeline:
         # best single view: with a rig, a calibrated one first (a set lifted in one camera's own
         # frame leaves the world frame: filters, jump gate and tracking restart there and back);
         # then the most confident keypoints, then the highest total confidence
-        name = max(good, key=lambda k: (self.multiview and k in calib, _n_good(good[k].conf, self.cfg.fitting.min_conf),
+        name = max(good, key=lambda k: (k in calib and self.lifts_to_world(k), _n_good(good[k].conf, self.cfg.fitting.min_conf),
                                         float(good[k].conf.sum()), k))
         cm = self._camera_model(name, present[name], calib)
         det = self.workers[name].detector if name in self.workers else None
         kp3 = self.comp.lift(good[name], cm, scale_m=self.cfg.model.stature_m,
                              depth_m=getattr(present[name].frame, "depth_m", None),
                              depth_unit=getattr(det, "depth_unit", "pixels"))
-        if self.multiview and name in calib:
-            # keep the world frame while the other views are missing
+        if name in calib and self.lifts_to_world(name):
+            # keep the world frame while the other views are missing; one posed camera alone: its world
             kp3 = dataclasses.replace(kp3, xyz_m=cm.cam_to_world(kp3.xyz_m), frame="world")
         if kp3.uv_px is None:
             kp3 = dataclasses.replace(kp3, cameras=(name,), uv_px=good[name].uv_px[None],

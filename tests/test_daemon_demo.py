@@ -142,11 +142,14 @@ def test_overlay_draws_keypoints_and_mesh(tmp_path):
     assert info == {"frames": 6, "with_keypoints": 6, "with_mesh": 0}
 
 
-def test_demo_draws_a_downscaled_video_through_the_calibration_at_its_size(tmp_path, monkeypatch, toy):
+@pytest.mark.parametrize("posed", [False, True])
+def test_demo_draws_a_downscaled_video_through_the_calibration_at_its_size(tmp_path, monkeypatch, toy, posed):
     """`mocapd demo` on a 640x480 copy of a view calibrated at 1280x960 (pipeline fakes behind
     the real video source): the overlay's mesh lies where the calibration adapted to the
     video's size projects the body, as the pipeline used it. It was drawn through the
-    calibration as loaded: twice as large, twice as far from the top-left corner."""
+    calibration as loaded: twice as large, twice as far from the top-left corner. With a pose
+    in the calibration (the demo's own cam01 has one) the poses are in its world frame, and the
+    mesh is drawn through that pose; without one (intrinsics only) in the camera's frame."""
     from mocapd.calibration import formats
     from mocapd.calibration.camera import CameraModel
     from mocapd.daemon import replay
@@ -160,6 +163,10 @@ def test_demo_draws_a_downscaled_video_through_the_calibration_at_its_size(tmp_p
             return dataclasses.replace(kp, uv_px=(kp.uv_px - BASE_UV.mean(0)) * 0.2 + (0.4 * w, 0.45 * h))
 
     calib = CameraModel.from_fov("cam01", (1280, 960), 90.0)
+    if posed:  # 1.5 m above a z-up world's floor (a Qualisys file's, turned y up by the demo), 22 degrees down
+        a = np.radians(22.0)
+        R = np.array([[1.0, 0.0, 0.0], [0.0, -np.sin(a), -np.cos(a)], [0.0, np.cos(a), -np.sin(a)]])  # rows: x, y, z
+        calib = calib.with_pose(R, -R @ np.array([0.0, 0.0, 1.5]))
     half = calib.scaled(0.5)  # the properly scaled intrinsics
     vid = write_video(tmp_path / "cam01.avi", [np.full((480, 640, 3), 30, np.uint8)] * 6, 30)
     real_replay, runs = replay.run_replay, []
@@ -187,14 +194,18 @@ def test_demo_draws_a_downscaled_video_through_the_calibration_at_its_size(tmp_p
         ok, img = cap.read()
         assert ok and img.shape[:2] == (240, 320)  # drawn at half the video's size
         p = r.pose
-        assert p.frame == "camera:cam01"
+        assert p.frame == ("world" if posed else "camera:cam01")
         xc = toy.vertices(p.pose_aa.reshape(1, 72), p.betas, p.trans_m[None], p.scale)[0]
+        if posed:  # (the calibration as the pipeline used it: y up, at the video's size)
+            xc = run.calibration["cam01"].world_to_cam(xc)
+            assert p.trans_m[1] < 1.5  # y up: below the camera, which looks down at the person
         want = np.full_like(img, 30)
         demo.draw_mesh(want, xc, half.project_cam(xc) * 0.5, np.asarray(toy.faces))
         demo.draw_keypoints(want, r.keypoints["cam01"].uv_px, r.keypoints["cam01"].conf, scale=0.5)
         drawn, want = (np.abs(a.astype(int) - 30).sum(axis=2) > 40 for a in (img, want))
-        assert not want[:40].any()  # below the frame's label
-        drawn[:40] = False
+        assert posed or not want[:40].any()  # below the frame's label (the upright world body reaches it)
+        drawn[:40] = want[:40] = False
+        assert want.sum() > 100
         # each drawn pixel within 1 px of one drawn through the scaled intrinsics and the other
         # way round (mp4 blurs the edges); through the loaded calibration it was 29 % and 11 %
         assert (drawn & _dilated(want)).sum() > 0.98 * drawn.sum()

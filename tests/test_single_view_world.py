@@ -1,0 +1,102 @@
+"""One calibrated camera (intrinsics and a pose): its lifted poses in the calibration's world
+frame, as a rig's are, so the y-up outputs see the body on the calibration's floor and not
+tilted by the camera's look. A camera of intrinsics only (at the world origin, identity pose:
+``calibrate intrinsics``, a field-of-view model) keeps its own frame."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from daemon_fakes import (  # noqa: E402
+    FakeFitter,
+    FakeRig,
+    FakeSink,
+    H,
+    W,
+    config,
+    make_components,
+    wait_until,
+)
+
+from mocapd.calibration.camera import CameraModel  # noqa: E402
+from mocapd.daemon.pipeline import Pipeline  # noqa: E402
+from mocapd.drivers.outputs.skeleton import to_yup  # noqa: E402
+
+
+class CamerasFitter(FakeFitter):
+    """FakeFitter that also keeps the cameras each fit was given (the L2D term's)."""
+
+    def __init__(self):
+        super().__init__()
+        self.cameras = []
+
+    def fit(self, kp, cameras=None):
+        self.cameras.append(cameras)
+        return super().fit(kp, cameras)
+
+
+def looking_down(name="cam0", height_m=1.5, pitch_deg=22.0) -> CameraModel:
+    """A camera ``height_m`` above a y-up world's floor, looking along +z and ``pitch_deg`` down."""
+    a = np.radians(pitch_deg)
+    # camera axes in world coordinates: z forward (down by the pitch), x the image's right
+    # (world -x: y up and z forward leave +x on the left), y down
+    z = np.array([0.0, -np.sin(a), np.cos(a)])
+    x = np.array([-1.0, 0.0, 0.0])
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])  # world -> camera
+    C = np.array([0.0, height_m, 0.0])
+    return CameraModel.from_fov(name, (W, H), 60.0).with_pose(R, -R @ C)
+
+
+def _run_one(cm):
+    rig = FakeRig(fps=100)
+    fitter = CamerasFitter()
+    sink = FakeSink(queue_len=1000)
+    pipe = Pipeline(config(1, calibrated=True, filter={"enabled": False}), make_components(rig, [sink], fitter, {"cam0": cm}))
+    assert not pipe.multiview
+    pipe.start()
+    try:
+        assert wait_until(lambda: len(sink.received) > 5)
+    finally:
+        assert pipe.stop(3)
+    return pipe, fitter, sink
+
+
+def test_one_calibrated_camera_poses_are_in_its_world_frame():
+    cm = looking_down()
+    pipe, fitter, sink = _run_one(cm)
+    assert {f for f, _ in fitter.fits} == {"world"} and fitter.fits[-1] == ("world", ("cam0",))
+    # the fit's 2D term projects through the calibration's own pose (the keypoints are in its world)
+    (used,) = fitter.cameras[-1].values()
+    np.testing.assert_allclose(used.R, cm.R)
+    np.testing.assert_allclose(used.t, cm.t)
+    p = sink.received[-1]
+    assert p.frame == "world"
+    # the fake lift puts every keypoint 3 m ahead of the camera, on its pixel's ray: in the
+    # world, that is the camera's own points moved by its pose (not turned 180 degrees about x)
+    from daemon_fakes import BASE_UV
+
+    xc = cm.world_to_cam(p.keypoints_m)
+    np.testing.assert_allclose(xc[:, 2], 3.0, atol=1e-9)
+    shift = cm.project_cam(xc) - BASE_UV  # (the fake detector moves the pattern by 0.01 px a frame)
+    np.testing.assert_allclose(shift, np.broadcast_to(shift[0], shift.shape), atol=1e-6)
+    assert abs(shift[0, 0] - shift[0, 1]) < 1e-6
+    # and the y-up outputs take it as it is: the camera is 1.5 m up and looks down, so the
+    # points are below it
+    _, J, tr = to_yup(p)
+    np.testing.assert_allclose(tr, p.trans_m)
+    assert np.cross(x := cm.R[0], cm.R[1]) @ cm.R[2] > 0.999 and cm.R[1, 1] < 0 and x[0] < 0  # (y down)
+    assert (J[:, 1] < 1.5).all() and (p.keypoints_m[:, 1] < 1.5).all()
+
+
+def test_intrinsics_only_camera_keeps_its_own_frame():
+    """No pose (at the world origin, identity rotation): the world would be the camera's own
+    frame, y down; the pose stays in ``camera:NAME`` and the outputs turn it y up."""
+    cm = CameraModel.from_fov("cam0", (W, H), 60.0)
+    pipe, fitter, sink = _run_one(cm)
+    assert fitter.fits[-1] == ("camera:cam0", ("cam0",))
+    assert sink.received[-1].frame == "camera:cam0"
