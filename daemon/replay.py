@@ -625,6 +625,28 @@ def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAME
     return cfg.model_copy(update={"cameras": cameras}), SyncPass(ref, found, lent, applied, run.frames, checks, period)
 
 
+def _pose_frames(results) -> str | None:
+    """Which frame the replay's poses are in (with counts when more than one); None: no pose."""
+    counts: dict[str, int] = {}
+    for r in results:
+        if (f := getattr(r.pose, "frame", None)) is not None:
+            counts[f] = counts.get(f, 0) + 1
+
+    def name(f: str) -> str:
+        if f == "world":
+            return "the calibration's world frame (y up)"
+        if f.startswith("camera:"):
+            return (f"camera {f[7:]}'s own frame (turned y up for the outputs; no pose for it in a "
+                    "calibration)")
+        return f
+
+    if not counts:
+        return None
+    if len(counts) == 1:
+        return name(next(iter(counts)))
+    return ", ".join(f"{name(f)} {c}" for f, c in counts.items())
+
+
 def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
     n = run.frames
     ex = run.extra
@@ -639,6 +661,8 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         ("tracking", f"{100.0 * run.tracked / n:.1f} %" if n else "-"),
         ("cameras", f"{len(run.cameras)} ({'triangulated' if ex.get('multiview') else 'single view'})"),
     ]
+    if (where := _pose_frames(run.results)) is not None:
+        rows.append(("poses in", where))
     rec = ex.get("recorded_span_s", 0.0)
     if not ex.get("lossless", True) and n >= 2 and span > 0 and rec > 0:
         speed = rec / span  # --realtime: how fast the recording went by

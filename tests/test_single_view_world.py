@@ -100,3 +100,24 @@ def test_intrinsics_only_camera_keeps_its_own_frame():
     pipe, fitter, sink = _run_one(cm)
     assert fitter.fits[-1] == ("camera:cam0", ("cam0",))
     assert sink.received[-1].frame == "camera:cam0"
+
+
+def test_the_replay_summary_says_which_frame_the_poses_are_in():
+    """`mocapd replay` / `mocapd demo`: a single view's poses are in the calibration's world or
+    in the camera's own frame; the summary says which (a user reading "single view" could not
+    tell whether the calibration's pose was used)."""
+    import types
+
+    from mocapd.daemon.pipeline import FrameResult
+    from mocapd.daemon.replay import ReplayRun, summary_rows
+
+    def run(*frames):
+        res = [FrameResult(i, i * 10**7, {}, None, types.SimpleNamespace(frame=f), "tracking", {}, None)
+               for i, f in enumerate(frames)]
+        return dict(summary_rows(ReplayRun(res, ["cam01"], 1.0, {}, {}, extra={"multiview": False})))
+
+    assert run("world", "world")["poses in"] == "the calibration's world frame (y up)"
+    got = run("camera:cam01")["poses in"]
+    assert got.startswith("camera cam01's own frame") and "no pose" in got
+    assert run("world", "camera:cam02", "world")["poses in"].startswith("the calibration's world frame (y up) 2, ")
+    assert "poses in" not in run()
