@@ -99,6 +99,8 @@ SWAP_PRIOR_MAX_NS = 100_000_000
 # triangulation: 29 mm mean a frame after, 48 mm four frames after; lifted 122 mm; linear,
 # the two meet at ~20 frames: calibration.triangulate.on_rays)
 SINGLE_VIEW_MAX_NS = 250_000_000
+#: the first this many fitted world-frame poses tell whether the world is y up (``_check_world_up``)
+UP_CHECK_POSES = 60
 # with two views and no prior the body's handedness names the wrong view (correct_swaps' anatomy)
 SWAP_ANATOMY = {"nose": HALPE_INDEX["nose"], **{
     key: (HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for key, n in (
@@ -919,6 +921,9 @@ class Pipeline:
         # model adapted from it (_calibration_at), so one odd frame costs no camera its calibration
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
         self._world_views = self._posed_views()
+        self._up_unit_sum = np.zeros(3)  # the first world-frame poses' pelvis -> neck directions, summed
+        self._up_count = 0
+        self._up_checked = False
         # the two (camera, size) caches below are written from the source threads and the fusion:
         # replaced whole under the lock, never changed, so a reader takes the dict as it is
         self._calib_lock = threading.Lock()
@@ -2001,6 +2006,8 @@ class Pipeline:
             if pose is not None:
                 out = dataclasses.replace(pose, tracking=state, seq=item.seq, timestamp_ns=item.timestamp_ns)
                 self._last_pose = out
+                if not self._up_checked and out.frame == "world":
+                    self._check_world_up(out)
             elif state == "lost" and self._last_pose is not None:
                 # sinks hear about the loss with the last good pose (hold-or-neutral is theirs)
                 out = dataclasses.replace(self._last_pose, tracking="lost", seq=item.seq,
@@ -2040,6 +2047,36 @@ class Pipeline:
                 self._call_on_result(FrameResult(item.seq, item.timestamp_ns, item.views, kp3d, out, state,
                                            dict(item.trace.stages_ms), e2e_ms))
         self._done.set()
+
+    def _check_world_up(self, pose: BodyPose) -> None:
+        """Say once when the first ``UP_CHECK_POSES`` world-frame poses do not stand along the
+        world's +y: the calibration's world is not y up as loaded (a file without ``[metadata]
+        world_up``, e.g. a board on the floor, whose z is down), and every y-up output shows the
+        person lying down. Naming the axis the body stands along as loaded, and the key that
+        turns it up for a file without one."""
+        J = np.asarray(pose.joints_m, dtype=np.float64)
+        if J.shape[0] <= 12:
+            return
+        up = J[12] - J[0]  # pelvis -> neck
+        n = float(np.linalg.norm(up))
+        if not np.isfinite(n) or n < 1e-6:
+            return
+        self._up_unit_sum += up / n
+        self._up_count += 1
+        if self._up_count < UP_CHECK_POSES:
+            return
+        self._up_checked = True
+        m = self._up_unit_sum / max(float(np.linalg.norm(self._up_unit_sum)), 1e-12)
+        i = int(np.argmax(np.abs(m)))
+        if i == 1 and m[1] > 0:  # standing (leaning up to 45 degrees): +y is the nearest axis
+            return
+        axis = ("-" if m[i] < 0 else "") + "xyz"[i]
+        deg = float(np.degrees(np.arccos(np.clip(m[1], -1.0, 1.0))))
+        log.warning("the body stands along the world's %s, not +y (its mean up %.0f deg from +y over the first %d "
+                    "poses): unless the person lay down, the calibration's world is not y up as loaded, and the "
+                    "y-up outputs (VMC, BVH, AMASS, hardware) show the person lying down or upside down; a "
+                    "calibration file without [metadata] world_up is taken as y up: add world_up = \"%s\" (a "
+                    "board that lay face up on the floor: \"-z\")", axis, deg, self._up_count, axis)
 
     def _call_on_result(self, r: FrameResult) -> None:
         try:

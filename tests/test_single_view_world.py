@@ -121,3 +121,46 @@ def test_the_replay_summary_says_which_frame_the_poses_are_in():
     assert got.startswith("camera cam01's own frame") and "no pose" in got
     assert run("world", "camera:cam02", "world")["poses in"].startswith("the calibration's world frame (y up) 2, ")
     assert "poses in" not in run()
+
+
+class _UpFitter(FakeFitter):
+    """FakeFitter whose body's pelvis -> neck points along ``up`` (in the keypoints' frame)."""
+
+    def __init__(self, up):
+        super().__init__()
+        self.up = np.asarray(up, float)
+
+    def fit(self, kp, cameras=None):
+        p = super().fit(kp, cameras)
+        J = np.array(p.joints_m)
+        J[12] = J[0] + 0.5 * self.up
+        return type(p)(p.timestamp_ns, p.pose_aa, p.betas, p.trans_m, p.scale, J, p.keypoints_m, frame=p.frame)
+
+
+def _warnings_with(up, cm, caplog, n=70):
+    import logging
+
+    rig = FakeRig(fps=200)
+    sink = FakeSink(queue_len=1000)
+    pipe = Pipeline(config(1, calibrated=True, filter={"enabled": False}),
+                    make_components(rig, [sink], _UpFitter(up), {"cam0": cm}))
+    with caplog.at_level(logging.WARNING, logger="mocapd.daemon.pipeline"):
+        pipe.start()
+        try:
+            assert wait_until(lambda: len(sink.received) > n, timeout=10)
+        finally:
+            assert pipe.stop(3)
+    return [r.getMessage() for r in caplog.records if "world_up" in r.getMessage()]
+
+
+def test_a_world_whose_up_is_not_y_is_said_once(caplog):
+    """A webcam calibrated against a board on the floor, its file without `world_up` (the
+    board's z, into it, is down): the world is taken as y up and the body lies along its -z.
+    Said once, naming the axis and the key to add; silent for a body standing up."""
+    got = _warnings_with((0.0, 0.0, -1.0), looking_down(), caplog)
+    assert len(got) == 1 and 'world_up = "-z"' in got[0]
+    caplog.clear()
+    assert _warnings_with((0.3, 1.0, 0.1), looking_down(), caplog) == []
+    # a camera frame (intrinsics only) is turned y up by the outputs: nothing to say
+    caplog.clear()
+    assert _warnings_with((0.0, 0.0, -1.0), CameraModel.from_fov("cam0", (W, H), 60.0), caplog) == []
