@@ -164,3 +164,21 @@ def test_a_world_whose_up_is_not_y_is_said_once(caplog):
     # a camera frame (intrinsics only) is turned y up by the outputs: nothing to say
     caplog.clear()
     assert _warnings_with((0.0, 0.0, -1.0), CameraModel.from_fov("cam0", (W, H), 60.0), caplog) == []
+
+
+def test_a_posed_camera_is_the_lifted_view_before_an_uncalibrated_one():
+    """Two cameras, only cam0 calibrated (with a pose): no triangulation, and the view lifted
+    is cam0's, in its world, though cam1 sees the person as well (a tie its name won before,
+    lifting in cam1's own frame)."""
+    rig = FakeRig(fps=100)
+    fitter = CamerasFitter()
+    sink = FakeSink(queue_len=1000)
+    pipe = Pipeline(config(2, calibrated=True, filter={"enabled": False}),
+                    make_components(rig, [sink], fitter, {"cam0": looking_down("cam0")}))
+    assert not pipe.multiview and pipe.lifts_to_world("cam0") and not pipe.lifts_to_world("cam1")
+    pipe.start()
+    try:
+        assert wait_until(lambda: len(fitter.fits) > 10)
+    finally:
+        assert pipe.stop(3)
+    assert set(fitter.fits[2:]) == {("world", ("cam0",))}
