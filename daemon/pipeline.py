@@ -1921,7 +1921,7 @@ class Pipeline:
             return models[key]
 
     def _lift_best(self, good: dict, present: dict, calib: dict, ts: int, seq: int) -> Keypoints3D:
-        # best single view: with a rig, a calibrated one first (a set lifted in one camera's own
+        # best single view: one that lifts into the world (lifts_to_world) first (a set lifted in one camera's own
         # frame leaves the world frame: filters, jump gate and tracking restart there and back);
         # then the most confident keypoints, then the highest total confidence
         name = max(good, key=lambda k: (k in calib and self.lifts_to_world(k), _n_good(good[k].conf, self.cfg.fitting.min_conf),
