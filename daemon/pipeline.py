@@ -99,6 +99,8 @@ SWAP_PRIOR_MAX_NS = 100_000_000
 # triangulation: 29 mm mean a frame after, 48 mm four frames after; lifted 122 mm; linear,
 # the two meet at ~20 frames: calibration.triangulate.on_rays)
 SINGLE_VIEW_MAX_NS = 250_000_000
+#: the first this many fitted world-frame poses tell whether the world is y up (``_check_world_up``)
+UP_CHECK_POSES = 60
 # with two views and no prior the body's handedness names the wrong view (correct_swaps' anatomy)
 SWAP_ANATOMY = {"nose": HALPE_INDEX["nose"], **{
     key: (HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for key, n in (
@@ -924,6 +926,10 @@ class Pipeline:
         # the rig as calibrated, never changed by the frames: a frame of another size gets a
         # model adapted from it (_calibration_at), so one odd frame costs no camera its calibration
         self.calibration = self._match_calibration(calibration) if calibration is not None else self._load_calibration()
+        self._world_views = self._posed_views()
+        self._up_unit_sum = np.zeros(3)  # the first world-frame poses' pelvis -> neck directions, summed
+        self._up_count = 0
+        self._up_checked = False
         # the two (camera, size) caches below are written from the source threads and the fusion:
         # replaced whole under the lock, never changed, so a reader takes the dict as it is
         self._calib_lock = threading.Lock()
@@ -1039,6 +1045,26 @@ class Pipeline:
         the rig, not of the frames: a set triangulates the views whose frames are calibrated."""
         return len(self.calibration) >= 2
 
+    def lifts_to_world(self, name: str) -> bool:
+        """Whether a view of camera ``name`` lifted alone is moved into the rig's world frame:
+        every calibrated camera of a rig (``multiview``), and a lone calibrated camera whose
+        calibration gives it a pose (its centre off the world origin: a webcam calibrated against
+        a board on the floor, one camera of a Qualisys rig), so the y-up outputs see the body on
+        the calibration's floor. A camera at the world origin holds intrinsics only
+        (``calibrate intrinsics``, an anipose file's first camera alone): that world is its own
+        frame, y down, and its poses stay in ``camera:NAME``, turned 180 degrees about x for the
+        outputs (``skeleton.to_yup``)."""
+        return name in self._world_views
+
+    def _posed_views(self) -> frozenset:
+        """The cameras of ``lifts_to_world`` (the calibration is fixed at construction)."""
+        if self.multiview:
+            return frozenset(self.calibration)
+        from mocapd.calibration.formats import COINCIDENT_M
+
+        return frozenset(n for n, cm in self.calibration.items()
+                         if float(np.linalg.norm(cm.center_world)) >= COINCIDENT_M)
+
     def add_frame_listener(self, fn: Callable) -> None:
         """``fn(Frame)`` for camera frames (latest per camera; off the capture path)."""
         self._dispatch.frame.append(fn)
@@ -1127,7 +1153,9 @@ class Pipeline:
             t.start()
             self._threads.append(t)
         log.info("pipeline started: %d camera(s) %s, %s, %d sink(s)%s", len(self.workers), list(self.workers),
-                 "multi-view (triangulation)" if self.multiview else "single view (lifting)", len(self._sinks),
+                 "multi-view (triangulation)" if self.multiview else
+                 "single view (lifting, in the calibration's world frame)" if self._world_views else
+                 "single view (lifting, in the camera's frame)", len(self._sinks),
                  ", lossless" if self.lossless else "")
         for note in [] if self.data_time else live_notes(c):
             log.warning("%s", note)
@@ -1921,18 +1949,18 @@ class Pipeline:
             return models[key]
 
     def _lift_best(self, good: dict, present: dict, calib: dict, ts: int, seq: int) -> Keypoints3D:
-        # best single view: with a rig, a calibrated one first (a set lifted in one camera's own
+        # best single view: one that lifts into the world (lifts_to_world) first (a set lifted in one camera's own
         # frame leaves the world frame: filters, jump gate and tracking restart there and back);
         # then the most confident keypoints, then the highest total confidence
-        name = max(good, key=lambda k: (self.multiview and k in calib, _n_good(good[k].conf, self.cfg.fitting.min_conf),
+        name = max(good, key=lambda k: (k in calib and self.lifts_to_world(k), _n_good(good[k].conf, self.cfg.fitting.min_conf),
                                         float(good[k].conf.sum()), k))
         cm = self._camera_model(name, present[name], calib)
         det = self.workers[name].detector if name in self.workers else None
         kp3 = self.comp.lift(good[name], cm, scale_m=self.cfg.model.stature_m,
                              depth_m=getattr(present[name].frame, "depth_m", None),
                              depth_unit=getattr(det, "depth_unit", "pixels"))
-        if self.multiview and name in calib:
-            # keep the world frame while the other views are missing
+        if name in calib and self.lifts_to_world(name):
+            # keep the world frame while the other views are missing; one posed camera alone: its world
             kp3 = dataclasses.replace(kp3, xyz_m=cm.cam_to_world(kp3.xyz_m), frame="world")
         if kp3.uv_px is None:
             kp3 = dataclasses.replace(kp3, cameras=(name,), uv_px=good[name].uv_px[None],
@@ -2006,6 +2034,8 @@ class Pipeline:
             if pose is not None:
                 out = dataclasses.replace(pose, tracking=state, seq=item.seq, timestamp_ns=item.timestamp_ns)
                 self._last_pose = out
+                if not self._up_checked and out.frame == "world":
+                    self._check_world_up(out)
             elif state == "lost" and self._last_pose is not None:
                 # sinks hear about the loss with the last good pose (hold-or-neutral is theirs)
                 out = dataclasses.replace(self._last_pose, tracking="lost", seq=item.seq,
@@ -2046,6 +2076,36 @@ class Pipeline:
                 self._call_on_result(FrameResult(item.seq, item.timestamp_ns, item.views, kp3d, out, state,
                                            dict(item.trace.stages_ms), e2e_ms))
         self._done.set()
+
+    def _check_world_up(self, pose: BodyPose) -> None:
+        """Say once when the first ``UP_CHECK_POSES`` world-frame poses do not stand along the
+        world's +y: the calibration's world is not y up as loaded (a file without ``[metadata]
+        world_up``, e.g. a board on the floor, whose z is down), and every y-up output shows the
+        person lying down. Naming the axis the body stands along as loaded, and the key that
+        turns it up for a file without one."""
+        J = np.asarray(pose.joints_m, dtype=np.float64)
+        if J.shape[0] <= 12:
+            return
+        up = J[12] - J[0]  # pelvis -> neck
+        n = float(np.linalg.norm(up))
+        if not np.isfinite(n) or n < 1e-6:
+            return
+        self._up_unit_sum += up / n
+        self._up_count += 1
+        if self._up_count < UP_CHECK_POSES:
+            return
+        self._up_checked = True
+        m = self._up_unit_sum / max(float(np.linalg.norm(self._up_unit_sum)), 1e-12)
+        i = int(np.argmax(np.abs(m)))
+        if i == 1 and m[1] > 0:  # standing (leaning up to 45 degrees): +y is the nearest axis
+            return
+        axis = ("-" if m[i] < 0 else "") + "xyz"[i]
+        deg = float(np.degrees(np.arccos(np.clip(m[1], -1.0, 1.0))))
+        log.warning("the body stands along the world's %s, not +y (its mean up %.0f deg from +y over the first %d "
+                    "poses): unless the person lay down, the calibration's world is not y up as loaded, and the "
+                    "y-up outputs (VMC, BVH, AMASS, hardware) show the person lying down or upside down; a "
+                    "calibration file without [metadata] world_up is taken as y up: add world_up = \"%s\" (a "
+                    "board that lay face up on the floor: \"-z\")", axis, deg, self._up_count, axis)
 
     def _call_on_result(self, r: FrameResult) -> None:
         try:
