@@ -1406,9 +1406,11 @@ class Pipeline:
         radius = 0.3 if target is None else max(0.3, fc.max_speed_mps * (ts - target[0]) * 1e-9)
         cam_list = [cams[n] for n in names]
         choice = None
-        if sw is not None:  # someone other than the person followed so far, seen by two views that agree
-            if target is not None:
-                sw["avoid"] = target[1]
+        if target is not None and sw is not None:
+            sw["avoid"] = target[1]
+        # someone other than the person followed so far, seen by two views that agree (after a
+        # looped file's wrap, avoid is None until the start rule has found the person there)
+        if sw is not None and sw["avoid"] is not None:
             choice = assoc.choose_views(cam_list, uv, conf, aim=self._rig_aim, avoid=sw["avoid"],
                                         avoid_radius_m=radius)
             if choice is not None:
@@ -1490,6 +1492,13 @@ class Pipeline:
             self._loop_pass = max(passes)
             self._person_epoch += 1
             self._rig_person, self._rig_views = None, ()
+            # the body moved with the file, not to someone else: a "next" in progress avoids
+            # whoever the start rule follows there (it took the one person of the demo, a metre
+            # from where it was, for another: "switched"), a reacquire compares with nobody
+            if self._person_switch is not None:
+                self._person_switch["avoid"] = None
+            if self._person_reacquire is not None:
+                self._person_reacquire["was"] = None
             self.loop_restarts += 1
             log.log(logging.INFO if self.loop_restarts == 1 else logging.DEBUG,
                     "the file sources started again (pass %d): tracking restarts there, not a jump of the body "
@@ -1616,7 +1625,8 @@ class Pipeline:
         rp = self._rig_person
         self._person_outcome(sw["id"], "next", "kept",
                              f"no other person seen by two views that agree within {PERSON_SWITCH_S:g} s: "
-                             f"still following the person at {_where(rp[1] if rp is not None else sw['avoid'])}",
+                             + (f"still following the person at {_where(rp[1] if rp is not None else sw['avoid'])}"
+                                if rp is not None or sw["avoid"] is not None else "nobody followed"),
                              None if rp is None else rp[1], level=logging.WARNING)
 
     def _person_reacquired(self, choice, names: list[str], ts: int) -> None:

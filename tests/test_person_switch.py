@@ -531,3 +531,41 @@ def test_a_reload_to_a_config_without_a_person_check_answers_the_request_naming_
     last = one.stats()["person"]["last"]
     assert last["id"] == rid and last["result"] == "nobody"
     assert "reloaded before it was decided" in last["message"] and "calibrated rig" in last["message"]
+
+
+def test_a_next_in_progress_when_a_looped_file_starts_again_does_not_take_the_same_person_for_another():
+    """Live, `mocapd person --next` on the looping single-person demo said "switched" to a
+    person at the clip's start: the loop's wrap moved the one person in view further from where
+    the "next" had last seen them than its avoid radius, so they were taken for someone else.
+    A wrap is the same file's body: the "next" goes on from the person the start rule finds
+    there, and with nobody else in view it ends "kept"."""
+    from mocapd.daemon.pipeline import _View
+    from mocapd.drivers.frame import Frame
+
+    A2 = body([1.0, 1.0, 0.3], 0)  # the clip's start: the same person a metre away
+    world = World([A], dict.fromkeys(NAMES, 0))
+    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
+    comp.make_detector, comp.association = world.make_detector, association
+    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
+    for w in pipe.workers.values():
+        w.prepare()
+
+    def check(ts, seq, loop_pass):
+        views = {}
+        for n in NAMES:
+            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq, meta={"loop_pass": loop_pass})
+            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
+        pipe._note_loop(views)
+        return pipe._check_person(views)
+
+    t0, dt = 10_000_000_000, 20_000_000
+    check(t0, 0, 0)
+    pipe.request_person("next")
+    check(t0 + dt, 1, 0)
+    assert pipe.stats()["person"]["pending"] == "next"
+    world.people = [A2]  # the file starts again
+    for i in range(2, 200):  # 4 s of sets: past PERSON_SWITCH_S
+        check(t0 + i * dt, i, 1)
+    p = pipe.stats()["person"]
+    assert p["last"]["result"] == "kept", p["last"]
+    assert p["switches"] == 0 and p["followed"] == pytest.approx(A2[HIP], abs=0.01)
