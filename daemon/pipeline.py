@@ -912,6 +912,9 @@ class Pipeline:
         self._person_epoch = 0
         # looping file sources: the last pass seen, and the restarts it caused (_note_loop)
         self._loop_pass = 0
+        # the rig followed someone when a looped file started again, and the start rule has not
+        # found them at the file's start yet (a "next" then waits for it: _person_take)
+        self._rig_wrapped = False
         self.loop_restarts = 0
         self._fusion_person = 0
         self._fit_person = 0
@@ -1424,6 +1427,7 @@ class Pipeline:
             keep = {names[i] for i in choice.views}
             body = assoc.body_from_points(choice.points)
             self._rig_person = (ts, np.asarray(choice.centre, np.float64), body)
+            self._rig_wrapped = False
         elif target is not None:
             # the followed person in fewer than two agreeing views: keep a view where it is
             body = target[2]
@@ -1475,7 +1479,7 @@ class Pipeline:
                 restart = getattr(self.workers[n].detector, "restart", None) if n in self.workers else None
                 if restart is not None:
                     restart()
-            self._rig_person, self._rig_views = None, ()
+            self._rig_person, self._rig_views, self._rig_wrapped = None, (), False
         return out
 
     def _note_loop(self, views: dict[str, _View]) -> None:
@@ -1491,6 +1495,7 @@ class Pipeline:
         if passes and max(passes) > self._loop_pass:
             self._loop_pass = max(passes)
             self._person_epoch += 1
+            self._rig_wrapped = self._rig_wrapped or self._rig_person is not None
             self._rig_person, self._rig_views = None, ()
             # the body moved with the file, not to someone else: a "next" in progress avoids
             # whoever the start rule follows there (it took the one person of the demo, a metre
@@ -1602,6 +1607,12 @@ class Pipeline:
             self._person_reacquire = {"id": rid, "was": was, "ts": ts, "deadline_ns": deadline}
             log.info("person reacquire (request %d): every view picks its person afresh", rid)
             return True
+        if was is None and self._rig_wrapped:  # (the wrap's sets: avoid whom the start rule finds there)
+            self._person_switch = {"id": rid, "avoid": None, "since_ns": ts, "deadline_ns": deadline,
+                                   "looked_ns": ts - int(PERSON_LOOK_EVERY_S * 1e9)}
+            log.info("person next (request %d): looking for someone other than the person the looped "
+                     "files' start shows", rid)
+            return False
         if was is None:
             self._person_outcome(rid, action, "nobody", "nobody is followed: nothing to switch from (the rig "
                                  "takes the person most views agree on as soon as two views agree)")

@@ -569,3 +569,39 @@ def test_a_next_in_progress_when_a_looped_file_starts_again_does_not_take_the_sa
     p = pipe.stats()["person"]
     assert p["last"]["result"] == "kept", p["last"]
     assert p["switches"] == 0 and p["followed"] == pytest.approx(A2[HIP], abs=0.01)
+
+
+def test_a_next_taken_at_a_looped_files_wrap_avoids_the_person_the_start_rule_finds_there():
+    """Live on the looping demo, a `mocapd person --next` that came in the set of a wrap said
+    "nobody is followed: nothing to switch from": the wrap had forgotten the person for that
+    set. It now waits for the start rule to find them at the file's start and avoids them
+    (one person: "kept")."""
+    from mocapd.daemon.pipeline import _View
+    from mocapd.drivers.frame import Frame
+
+    A2 = body([1.0, 1.0, 0.3], 0)
+    world = World([A], dict.fromkeys(NAMES, 0))
+    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
+    comp.make_detector, comp.association = world.make_detector, association
+    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
+    for w in pipe.workers.values():
+        w.prepare()
+
+    def check(ts, seq, loop_pass):
+        views = {}
+        for n in NAMES:
+            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq, meta={"loop_pass": loop_pass})
+            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
+        pipe._note_loop(views)
+        return pipe._check_person(views)
+
+    t0, dt = 10_000_000_000, 20_000_000
+    check(t0, 0, 0)
+    check(t0 + dt, 1, 0)
+    world.people = [A2]
+    pipe.request_person("next")  # taken at the wrap's set
+    for i in range(2, 200):
+        check(t0 + i * dt, i, 1)
+    p = pipe.stats()["person"]
+    assert p["last"]["result"] == "kept", p["last"]
+    assert "still following the person at (1.00, 1.00, 0.30) m" in p["last"]["message"]
