@@ -231,9 +231,11 @@ def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float
     kp3d_conf = np.zeros((T, N_KP))
     ts = np.zeros(T, dtype=np.int64)
     # a row without a pose says so: "none" before anyone was tracked, else "lost" (the filter
-    # still says "tracking" through a short gap, but the row holds NaN, no pose)
-    tracking = np.array([(r.tracking or "none") if r.pose is not None or (r.tracking or "none") == "none"
-                         else "lost" for r in results], dtype="<U10")
+    # still says "tracking" through a short gap, but the row holds NaN, no pose). A "lost"
+    # result's pose is the last good one repeated for the sinks' hold: no pose of this frame
+    posed = [r.pose is not None and r.tracking != "lost" for r in results]
+    tracking = np.array([(r.tracking or "none") if p or (r.tracking or "none") == "none"
+                         else "lost" for r, p in zip(results, posed, strict=True)], dtype="<U10")
     betas = np.zeros(10)
     frame = ""
     for t, r in enumerate(results):
@@ -246,7 +248,7 @@ def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float
         if r.kp3d is not None:
             kp3d[t] = r.kp3d.xyz_m
             kp3d_conf[t] = r.kp3d.conf
-        if r.pose is not None:
+        if posed[t]:
             poses[t] = r.pose.pose_aa.ravel()
             trans[t] = r.pose.trans_m
             scale[t] = r.pose.scale
@@ -255,7 +257,7 @@ def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float
     # each row's own shape (a streaming fit settles it over the first frames); NaN without a pose
     betas_rows = np.full((T, betas.size), np.nan)
     for t, r in enumerate(results):
-        if r.pose is not None and np.size(r.pose.betas) == betas.size:
+        if posed[t] and np.size(r.pose.betas) == betas.size:
             betas_rows[t] = np.asarray(r.pose.betas, dtype=np.float64).ravel()
     if fps is None:
         d = np.diff(ts)

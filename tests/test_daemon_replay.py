@@ -480,6 +480,23 @@ def test_a_row_without_a_pose_is_never_labelled_tracking():
     assert np.isnan(d["poses"][[0, 2]]).all() and np.isfinite(d["poses"][[1, 3]]).all()
 
 
+def test_a_lost_row_holds_nan_not_the_last_pose_repeated():
+    """Past filter.lost_after_s the pipeline hands its sinks the last good pose flagged "lost"
+    (their hold-or-neutral): POSES.npz wrote that stale pose into every later row of the gap
+    (on a clip with 0.83 s of nobody, 29 rows NaN, then 21 rows of the frozen pose), against
+    its own rule that a row without a pose holds NaN."""
+    from mocapd.daemon.pipeline import FrameResult
+    from mocapd.daemon.replay import results_to_arrays
+
+    pose = _pose_for_rows()
+    rows = [FrameResult(t, t, {}, None, p, tr, {}, None)
+            for t, (p, tr) in enumerate([(pose, "tracking"), (None, "tracking"), (pose, "lost"), (pose, "reacquired")])]
+    d = results_to_arrays(rows, ["cam0"])
+    assert list(d["tracking"]) == ["tracking", "lost", "lost", "reacquired"]
+    assert np.isnan(d["poses"][[1, 2]]).all() and np.isnan(d["trans"][2]).all() and np.isnan(d["scale"][2])
+    assert np.isnan(d["betas_per_frame"][2]).all() and np.isfinite(d["poses"][[0, 3]]).all()
+
+
 def _pose_for_rows():
     from mocapd.fitting.types import BodyPose
 
