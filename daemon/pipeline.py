@@ -1406,7 +1406,12 @@ class Pipeline:
             self._rig_aim = assoc.aim_point(list(self.calibration.values()))
         reacquire = self._person_take(target, ts)  # True: the views start afresh after this set
         sw = self._person_switch  # a "next" in progress
-        radius = 0.3 if target is None else max(0.3, fc.max_speed_mps * (ts - target[0]) * 1e-9)
+        # how far the person followed may have gone since last seen: also past lost_after_s (a
+        # rig's sparse sets), where a "next" took the one person of the demo, moved 0.44 m, for
+        # another with 0.3 m (at most lost_after_s of it: as far as a target's)
+        seen = target if target is not None else self._rig_person
+        since = (ts - seen[0]) * 1e-9 if seen is not None and ts >= seen[0] else 0.0
+        radius = max(0.3, fc.max_speed_mps * min(since, fc.lost_after_s))
         cam_list = [cams[n] for n in names]
         choice = None
         if target is not None and sw is not None:

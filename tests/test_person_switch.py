@@ -605,3 +605,37 @@ def test_a_next_taken_at_a_looped_files_wrap_avoids_the_person_the_start_rule_fi
     p = pipe.stats()["person"]
     assert p["last"]["result"] == "kept", p["last"]
     assert "still following the person at (1.00, 1.00, 0.30) m" in p["last"]["message"]
+
+
+def test_a_next_on_sets_further_apart_than_lost_after_s_does_not_take_the_person_moved_for_another():
+    """Live on a loaded machine the rig's sets came 0.27-0.53 s apart, and `mocapd person
+    --next` on the single-person demo said "switched" to the one person, 0.44 m on from where
+    the last set had seen them: past filter.lost_after_s the avoided person's radius fell back
+    to 0.3 m, where a set that near gives it max_speed_mps x the time since (at most
+    lost_after_s of it, as for the person followed)."""
+    from mocapd.daemon.pipeline import _View
+    from mocapd.drivers.frame import Frame
+
+    world = World([A], dict.fromkeys(NAMES, 0))
+    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
+    comp.make_detector, comp.association = world.make_detector, association
+    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
+    for w in pipe.workers.values():
+        w.prepare()
+
+    def check(ts, seq):
+        views = {}
+        for n in NAMES:
+            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq)
+            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
+        return pipe._check_person(views)
+
+    t0, dt = 10_000_000_000, int((pipe.cfg.filter.lost_after_s + 0.05) * 1e9)
+    check(t0, 0)
+    pipe.request_person("next")
+    for i in range(1, 6):  # 2.75 s of sets 0.55 s apart, the person walking 0.45 m between them
+        world.people = [A + [0.45 * i, 0.0, 0.0]]
+        check(t0 + i * dt, i)
+    p = pipe.stats()["person"]
+    assert p["last"]["result"] == "kept", p["last"]
+    assert p["switches"] == 0
