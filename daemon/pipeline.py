@@ -1639,10 +1639,11 @@ class Pipeline:
     def _person_kept(self, sw: dict) -> None:
         self._person_switch = None
         rp = self._rig_person
-        self._person_outcome(sw["id"], "next", "kept",
+        kept = rp is not None or sw["avoid"] is not None  # (not after a looped file's wrap showed nobody)
+        self._person_outcome(sw["id"], "next", "kept" if kept else "nobody",
                              f"no other person seen by two views that agree within {PERSON_SWITCH_S:g} s: "
                              + (f"still following the person at {_where(rp[1] if rp is not None else sw['avoid'])}"
-                                if rp is not None or sw["avoid"] is not None else "nobody followed"),
+                                if kept else "nobody followed"),
                              None if rp is None else rp[1], level=logging.WARNING)
 
     def _person_reacquired(self, choice, names: list[str], ts: int) -> None:

@@ -639,3 +639,38 @@ def test_a_next_on_sets_further_apart_than_lost_after_s_does_not_take_the_person
     p = pipe.stats()["person"]
     assert p["last"]["result"] == "kept", p["last"]
     assert p["switches"] == 0
+
+
+def test_a_next_whose_person_the_looped_files_start_does_not_show_ends_nobody_not_kept():
+    """A wrap during a "next" and nobody two views agree on after it: the outcome said "kept"
+    ("still following" nobody); it is "nobody", as the message says."""
+    from mocapd.daemon.pipeline import _View
+    from mocapd.drivers.frame import Frame
+
+    world = World([A], dict.fromkeys(NAMES, 0))
+    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
+    comp.make_detector, comp.association = world.make_detector, association
+    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
+    for w in pipe.workers.values():
+        w.prepare()
+
+    def check(ts, seq, loop_pass):
+        views = {}
+        for n in NAMES:
+            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq, meta={"loop_pass": loop_pass})
+            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
+        pipe._note_loop(views)
+        return pipe._check_person(views)
+
+    t0, dt = 10_000_000_000, 20_000_000
+    check(t0, 0, 0)
+    pipe.request_person("next")
+    check(t0 + dt, 1, 0)
+    world.people = []  # the file's start shows nobody
+    for w in pipe.workers.values():
+        w.detector.who = None
+    for i in range(2, 150):
+        check(t0 + i * dt, i, 1)
+    p = pipe.stats()["person"]
+    assert p["last"]["result"] == "nobody" and "nobody followed" in p["last"]["message"], p["last"]
+    assert p["followed"] is None
