@@ -920,6 +920,9 @@ class Pipeline:
         self._person_epoch = 0
         # looping file sources: the last pass seen, and the restarts it caused (_note_loop)
         self._loop_pass = 0
+        # the rig followed someone when a looped file started again, and the start rule has not
+        # found them at the file's start yet (a "next" then waits for it: _person_take)
+        self._rig_wrapped = False
         self.loop_restarts = 0
         self._fusion_person = 0
         self._fit_person = 0
@@ -1459,12 +1462,19 @@ class Pipeline:
             self._rig_aim = assoc.aim_point(list(self.calibration.values()))
         reacquire = self._person_take(target, ts)  # True: the views start afresh after this set
         sw = self._person_switch  # a "next" in progress
-        radius = 0.3 if target is None else max(0.3, fc.max_speed_mps * (ts - target[0]) * 1e-9)
+        # how far the person followed may have gone since last seen: also past lost_after_s (a
+        # rig's sparse sets), where a "next" took the one person of the demo, moved 0.44 m, for
+        # another with 0.3 m (at most lost_after_s of it: as far as a target's)
+        seen = target if target is not None else self._rig_person
+        since = (ts - seen[0]) * 1e-9 if seen is not None and ts >= seen[0] else 0.0
+        radius = max(0.3, fc.max_speed_mps * min(since, fc.lost_after_s))
         cam_list = [cams[n] for n in names]
         choice = None
-        if sw is not None:  # someone other than the person followed so far, seen by two views that agree
-            if target is not None:
-                sw["avoid"] = target[1]
+        if target is not None and sw is not None:
+            sw["avoid"] = target[1]
+        # someone other than the person followed so far, seen by two views that agree (after a
+        # looped file's wrap, avoid is None until the start rule has found the person there)
+        if sw is not None and sw["avoid"] is not None:
             choice = assoc.choose_views(cam_list, uv, conf, aim=self._rig_aim, avoid=sw["avoid"],
                                         avoid_radius_m=radius)
             if choice is not None:
@@ -1478,6 +1488,7 @@ class Pipeline:
             keep = {names[i] for i in choice.views}
             body = assoc.body_from_points(choice.points)
             self._rig_person = (ts, np.asarray(choice.centre, np.float64), body)
+            self._rig_wrapped = False
         elif target is not None:
             # the followed person in fewer than two agreeing views: keep a view where it is
             body = target[2]
@@ -1529,7 +1540,7 @@ class Pipeline:
                 restart = getattr(self.workers[n].detector, "restart", None) if n in self.workers else None
                 if restart is not None:
                     restart()
-            self._rig_person, self._rig_views = None, ()
+            self._rig_person, self._rig_views, self._rig_wrapped = None, (), False
         return out
 
     def _note_loop(self, views: dict[str, _View]) -> None:
@@ -1545,7 +1556,15 @@ class Pipeline:
         if passes and max(passes) > self._loop_pass:
             self._loop_pass = max(passes)
             self._person_epoch += 1
+            self._rig_wrapped = self._rig_wrapped or self._rig_person is not None
             self._rig_person, self._rig_views = None, ()
+            # the body moved with the file, not to someone else: a "next" in progress avoids
+            # whoever the start rule follows there (it took the one person of the demo, a metre
+            # from where it was, for another: "switched"), a reacquire compares with nobody
+            if self._person_switch is not None:
+                self._person_switch["avoid"] = None
+            if self._person_reacquire is not None:
+                self._person_reacquire["was"] = None
             self.loop_restarts += 1
             log.log(logging.INFO if self.loop_restarts == 1 else logging.DEBUG,
                     "the file sources started again (pass %d): tracking restarts there, not a jump of the body "
@@ -1649,6 +1668,12 @@ class Pipeline:
             self._person_reacquire = {"id": rid, "was": was, "ts": ts, "deadline_ns": deadline}
             log.info("person reacquire (request %d): every view picks its person afresh", rid)
             return True
+        if was is None and self._rig_wrapped:  # (the wrap's sets: avoid whom the start rule finds there)
+            self._person_switch = {"id": rid, "avoid": None, "since_ns": ts, "deadline_ns": deadline,
+                                   "looked_ns": ts - int(PERSON_LOOK_EVERY_S * 1e9)}
+            log.info("person next (request %d): looking for someone other than the person the looped "
+                     "files' start shows", rid)
+            return False
         if was is None:
             self._person_outcome(rid, action, "nobody", "nobody is followed: nothing to switch from (the rig "
                                  "takes the person most views agree on as soon as two views agree)")
@@ -1670,9 +1695,11 @@ class Pipeline:
     def _person_kept(self, sw: dict) -> None:
         self._person_switch = None
         rp = self._rig_person
-        self._person_outcome(sw["id"], "next", "kept",
+        kept = rp is not None or sw["avoid"] is not None  # (not after a looped file's wrap showed nobody)
+        self._person_outcome(sw["id"], "next", "kept" if kept else "nobody",
                              f"no other person seen by two views that agree within {PERSON_SWITCH_S:g} s: "
-                             f"still following the person at {_where(rp[1] if rp is not None else sw['avoid'])}",
+                             + (f"still following the person at {_where(rp[1] if rp is not None else sw['avoid'])}"
+                                if kept else "nobody followed"),
                              None if rp is None else rp[1], level=logging.WARNING)
 
     def _person_reacquired(self, choice, names: list[str], ts: int) -> None:
