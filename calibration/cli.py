@@ -332,7 +332,10 @@ def _extrinsics(args) -> int:
         c, r = board.corners
         raise CalibrationError("; ".join(f"--camera {n}: the board ({board.kind}, {c}x{r} inner corners) was not "
                                          f"found in {', '.join(sources[n])}" for n in blind)
-                               + ": check --board and --corners (or give the others alone, with --only-given)")
+                               + ": check --board and --corners"
+                               # the others alone only where two or more saw it (none: it named them all)
+                               + (" (or give the others alone, with --only-given)" if len(dets) - len(blind) >= 2
+                                  else ""))
     res = calibrate_extrinsics(board, {n: intr[n] for n in sources}, dets,
                                refine_intrinsics=args.refine_intrinsics)
     cams = {n: res.cameras[n] for n in intr if n in res.cameras}

@@ -244,6 +244,26 @@ def test_cli_extrinsics_names_a_camera_that_never_saw_the_board(tmp_path, capsys
     assert not out.exists()
 
 
+def test_cli_extrinsics_no_camera_saw_the_board_offers_no_only_given(tmp_path, capsys):
+    """With no camera (or one) that saw the board there are no "others" to give alone:
+    the error said "or give the others alone, with --only-given", also when --only-given
+    was given, which could not help."""
+    from mocapd.daemon.cli import main
+
+    cams, args, intr = rendered_rig(tmp_path, "charuco", (6, 4))
+    for n in ("c0", "c1", "c2"):
+        for f in (tmp_path / n).iterdir():
+            cv2.imwrite(str(f), np.full((480, 640), 128, np.uint8))
+    out = tmp_path / "rig.toml"
+    rc = main(["calibrate", "extrinsics", "--intrinsics", str(intr), *args, "--board", "charuco",
+               "--corners", "6x4", "--square-mm", "50", "--out", str(out), "--no-progress", "--only-given"])
+    assert rc == 2
+    err = capsys.readouterr().err.split("error:")[-1]
+    assert "--camera c0" in err and "--camera c2" in err and "check --board and --corners" in err
+    assert "--only-given" not in err and "others" not in err
+    assert not out.exists()
+
+
 def test_cli_extrinsics_warns_when_the_cameras_views_are_not_of_one_moment(tmp_path, capsys):
     """Views of different moments (cameras without hardware sync, a board that moved; here c1's
     images paired one pose off) solve to a rig tens of px off: it was written without a word.
