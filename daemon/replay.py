@@ -676,7 +676,10 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
                      + " placed at the last triangulated set's depth"))
     for name, st in run.stats.get("sinks", {}).items():
         keys = [k for k in ("sent", "submitted", "drops", "errors", "clients") if k in st]
-        rows.append((f"sink {name}", ", ".join(f"{k} {st[k]}" for k in keys) or "-"))
+        row = ", ".join(f"{k} {st[k]}" for k in keys) or "-"
+        if st.get("errors") and st.get("last_error"):  # (why: a port held by a running daemon, ...)
+            row += f"; last error: {st['last_error']}"
+        rows.append((f"sink {name}", row))
     for name, note in run.extra.get("incomplete", {}).items():
         rows.append((f"{name} ended early", note))
     for name, n in run.extra.get("skipped", {}).items():

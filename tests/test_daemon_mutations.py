@@ -808,6 +808,19 @@ def test_the_replay_summary_names_the_swaps_undone_and_the_jumps_held_out():
     assert not {"swaps undone", "jumps held out", "other person", "views aligned", "one view on its rays"} & set(quiet)
 
 
+def test_the_replay_summary_names_a_sinks_last_error():
+    """A sink that failed (the demo's WebSocket port held by a running daemon: it never served)
+    showed only "errors 5" in the summary; the reason was in a log line scrolled away."""
+    from mocapd.daemon.replay import ReplayRun, summary_rows
+
+    err = "websocket 127.0.0.1:8479: [Errno 98] address already in use"
+    sinks = {"websocket": {"submitted": 10, "drops": 6, "errors": 5, "clients": 0, "last_error": err},
+             "vmc": {"submitted": 10, "drops": 0, "errors": 0, "last_error": ""}}
+    got = dict(summary_rows(ReplayRun([_row(i + 1, 0) for i in range(3)], ["cam0"], 3.0, {"sinks": sinks}, {})))
+    assert got["sink websocket"] == f"submitted 10, drops 6, errors 5, clients 0; last error: {err}"
+    assert got["sink vmc"] == "submitted 10, drops 0, errors 0"
+
+
 def test_a_realtime_replay_below_0_9_of_the_recorded_speed_says_it_fell_behind():
     from mocapd.daemon.replay import ReplayRun, summary_rows
 
