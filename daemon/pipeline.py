@@ -520,6 +520,7 @@ class _CameraWorker:
         p = self.pipe
         backoff = 0.1
         opened_once = False
+        open_fails, open_fault = 0, None  # failed opens in a row, the fault last warned about
         try:
             while not p._stop_intake.is_set():
                 if self.src is None:
@@ -528,6 +529,9 @@ class _CameraWorker:
                         if opened_once:
                             self.reconnects += 1
                             log.info("camera %s: reconnected", self.name)
+                        elif open_fails:
+                            log.info("camera %s: opened after %d failed attempt(s)", self.name, open_fails)
+                        open_fails, open_fault = 0, None
                         opened_once = True
                         self._reopened = True  # a new connection: its clock may have restarted
                         self._src_reconnects = self._driver_reconnects()
@@ -538,8 +542,15 @@ class _CameraWorker:
                             self.error = str(e)
                             log.error("camera %s: %s", self.name, e)
                             break
+                        open_fails += 1
                         if isinstance(e, DeviceError):
-                            log.warning("camera %s: cannot open (%s); retrying in %.1f s", self.name, e, backoff)
+                            # warned once per fault (a webcam not plugged in: every retry, ~360
+                            # lines an hour); its repeats at debug, counted in the stats' failures
+                            same = str(e) == open_fault
+                            open_fault = str(e)
+                            log.log(logging.DEBUG if same else logging.WARNING,
+                                    "camera %s: cannot open (%s); retrying in %.1f s%s", self.name, e, backoff,
+                                    "" if same else " (repeats logged at debug)")
                         else:
                             _stage_error(f"camera {self.name} open", e)
                         p._stop_intake.wait(backoff)

@@ -181,6 +181,30 @@ def test_single_camera_publishes_with_timings_and_latency():
     assert ts == sorted(ts)
 
 
+def test_a_camera_that_does_not_open_is_warned_about_once_not_at_every_retry(caplog):
+    """A webcam that is not plugged in was warned about at every retry ("cannot open (...);
+    retrying in 5.0 s" every ~10 s, for as long as the daemon ran: ~360 lines an hour in the
+    journal). The first failure is a warning, the repeats of the same fault debug lines, and
+    the camera coming up says after how many failed attempts."""
+    import logging
+
+    rig = FakeRig(fps=100)
+    rig.unplugged.add("cam0")
+    sink = FakeSink(queue_len=1000)
+    pipe = Pipeline(config(1, filter={"lost_after_s": 0.1}), make_components(rig, [sink]))
+    with caplog.at_level(logging.DEBUG, logger="mocapd.daemon.pipeline"):
+        pipe.start()
+        assert wait_until(lambda: pipe.workers["cam0"].failures >= 5, timeout=5)
+        rig.unplugged.clear()
+        assert wait_until(lambda: len(sink.received) > 5, timeout=5)
+        assert pipe.stop(3)
+    fails = [r for r in caplog.records if "cannot open" in r.getMessage()]
+    assert len(fails) >= 5
+    assert [r.levelno for r in fails].count(logging.WARNING) == 1 and fails[0].levelno == logging.WARNING
+    up = [r.getMessage() for r in caplog.records if r.levelno == logging.INFO and "failed attempt" in r.getMessage()]
+    assert len(up) == 1 and "camera cam0: opened after" in up[0], up
+
+
 def test_camera_vanishes_and_returns_pipeline_recovers():
     rig = FakeRig(fps=100)
     sink = FakeSink(queue_len=1000)
