@@ -181,13 +181,27 @@ def test_single_camera_publishes_with_timings_and_latency():
     assert ts == sorted(ts)
 
 
-def test_a_camera_that_does_not_open_is_warned_about_once_not_at_every_retry(caplog):
+def test_a_camera_that_does_not_open_is_warned_about_once_not_at_every_retry(caplog, monkeypatch):
     """A webcam that is not plugged in was warned about at every retry ("cannot open (...);
     retrying in 5.0 s" every ~10 s, for as long as the daemon ran: ~360 lines an hour in the
     journal). The first failure is a warning, the repeats of the same fault debug lines, and
     the camera coming up says after how many failed attempts."""
     import logging
 
+    from daemon_fakes import FakeCamera
+
+    from mocapd.daemon.errors import DeviceNotAvailable
+
+    tries = []
+
+    def fake_open(self):  # as CameraSource says it: "... after N attempt(s)", N varying
+        if self.name in self.rig.unplugged:
+            tries.append(1)
+            raise DeviceNotAvailable(f"{self.name}: did not open within 0.5 s after {len(tries) % 3 + 9} attempt(s)")
+        return real_open(self)
+
+    real_open = FakeCamera.open
+    monkeypatch.setattr(FakeCamera, "open", fake_open)
     rig = FakeRig(fps=100)
     rig.unplugged.add("cam0")
     sink = FakeSink(queue_len=1000)
