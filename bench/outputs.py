@@ -164,14 +164,17 @@ def main() -> int:
         r.start()
 
     vmc_lat: list[float] = []
+    first_s: list[float] = []  # the first pose's capture time: /VMC/Ext/T counts from the sink's first pose
     disp = dispatcher.Dispatcher()
-    disp.map("/VMC/Ext/T", lambda _a, t: vmc_lat.append(time.monotonic() - t))
+    disp.map("/VMC/Ext/T", lambda _a, t: vmc_lat.append(time.monotonic() - first_s[0] - t) if first_s else None)
     osc = osc_server.ThreadingOSCUDPServer(("127.0.0.1", 0), disp)
     threading.Thread(target=osc.serve_forever, daemon=True).start()
 
     outputs = [
         OutputConfig(kind="maestro", name="maestro24", port=os.ttyname(m_slave), baudrate=115200, channels=maestro_ch),
-        OutputConfig(kind="dynamixel", name="dxl6", port=os.ttyname(d_slave), baudrate=1_000_000, channels=dxl_ch),
+        # no servo answers on the pty: its status reads would be a device fault (no reply, reconnect)
+        OutputConfig(kind="dynamixel", name="dxl6", port=os.ttyname(d_slave), baudrate=1_000_000, channels=dxl_ch,
+                     status_period_s=0.0),
         OutputConfig(kind="vmc", udp_port=osc.server_address[1]),
         OutputConfig(kind="websocket", tcp_port=0),
         OutputConfig(kind="bvh", path=str(tmp / "bench.bvh")),
@@ -206,6 +209,8 @@ def main() -> int:
         k = published % T
         now_ns = time.monotonic_ns()
         if ok[k]:
+            if not first_s:  # the first pose published (rows without a pose are sent only after one)
+                first_s.append(now_ns * 1e-9)
             last = BodyPose(timestamp_ns=now_ns, pose_aa=poses[k].reshape(24, 3), betas=betas, trans_m=trans[k],
                             scale=float(scale[k]), joints_m=J[k], keypoints_m=K[k], seq=published)
             fan.publish(last)
