@@ -239,11 +239,16 @@ class _StatsCollector:
         lag = GaugeMetricFamily("mocapd_camera_arrival_lag_seconds", "how long after their stamps a camera's frames "
                                 "reach the frame grouping (median; the sets wait for the slowest camera's)",
                                 labels=["camera"])
+        down = GaugeMetricFamily("mocapd_camera_down", "1 while the camera delivers no frames, with why when "
+                                 "known (its last open or read fault)", labels=["camera", "reason"])
         for cam, c in s.get("cameras", {}).items():
             up.add_metric([cam], 1.0 if c.get("up") else 0.0)
+            if not c.get("up"):
+                down.add_metric([cam, str(c.get("down_reason") or "")], 1.0)
             if isinstance(c.get("arrival_lag_ms"), float):
                 lag.add_metric([cam], c["arrival_lag_ms"] / 1e3)
         yield up
+        yield down
         yield lag
         es = GaugeMetricFamily("mocapd_estop_latched", "1 while the emergency stop is latched (every hardware sink "
                                "in its safe state), with why", labels=["reason"])
@@ -259,11 +264,16 @@ class _StatsCollector:
             yield GaugeMetricFamily("mocapd_fit_compiled", "1 when the fit runs on the compiled kernels, 0 while "
                                     "they compile (numpy path)", value=1.0 if s["fit_path"] == "compiled" else 0.0)
         sk = GaugeMetricFamily("mocapd_sink_stat", "numeric statistics of each sink", labels=["sink", "stat"])
+        sd = GaugeMetricFamily("mocapd_sink_down", "1 while a sink with a device or endpoint is not connected, "
+                               "with its last error", labels=["sink", "reason"])
         for name, d in s.get("sinks", {}).items():
             for key, val in (d or {}).items():
                 if isinstance(val, bool | int | float):
                     sk.add_metric([name, key], float(val))
+            if "connected" in (d or {}) and not d["connected"]:
+                sd.add_metric([name, str(d.get("last_error") or "")], 1.0)
         yield sk
+        yield sd
 
 
 class MetricsServer:
@@ -370,8 +380,10 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     lost = {lb["camera"]: v for lb, v in m.get("mocapd_person_losses_total", [])}
     det = {lb["camera"]: v for lb, v in m.get("mocapd_person_detections_total", [])}
     lags = {lb["camera"]: v for lb, v in m.get("mocapd_camera_arrival_lag_seconds", [])}
+    why = {lb["camera"]: lb.get("reason", "") for lb, v in m.get("mocapd_camera_down", []) if v}
     for cam in sorted(up):
-        line = f"camera {cam}: {'up' if up[cam] else 'DOWN'}, reconnects {int(rec.get(cam, 0))}"
+        state = "up" if up[cam] else f"DOWN ({why[cam]})" if why.get(cam) else "DOWN"
+        line = f"camera {cam}: {state}, reconnects {int(rec.get(cam, 0))}"
         if cam in lags:  # (live rigs of several cameras: the sets wait for the slowest camera's)
             line += f", frames {lags[cam] * 1e3:.0f} ms after their stamps"
         if det.get(cam) or lost.get(cam):  # (a model without a person detector runs none)
@@ -398,6 +410,8 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     sinks: dict[str, dict[str, float]] = collections.defaultdict(dict)
     for lb, v in m.get("mocapd_sink_stat", []):
         sinks[lb["sink"]][lb["stat"]] = v
+    sink_why = {lb["sink"]: lb.get("reason", "") for lb, v in m.get("mocapd_sink_down", []) if v}
     for name, d in sorted(sinks.items()):
-        lines.append(f"sink {name}: " + ", ".join(f"{k} {v:g}" for k, v in sorted(d.items())))
+        lines.append(f"sink {name}: " + ", ".join(f"{k} {v:g}" for k, v in sorted(d.items()))
+                     + (f"; not connected: {sink_why[name]}" if sink_why.get(name) else ""))
     return "\n".join(lines)

@@ -479,6 +479,7 @@ class _CameraWorker:
         # why this camera's source gave up for good (a file that cannot be opened or decoded)
         self.error: str | None = None
         self.read_fault: str | None = None  # why a file's read failed mid-run, ending it
+        self.fault: str | None = None  # the last open or read fault, until a frame comes (status says why DOWN)
         self._final_failure = False
         self.frame_size: tuple[int, int] | None = None  # (w, h) of the latest frame
         self.uncalibrated = 0  # frames of a calibrated camera whose size the calibration cannot fit
@@ -546,6 +547,7 @@ class _CameraWorker:
                     except Exception as e:  # DeviceError, or anything a driver raises: retry
                         self.failures += 1
                         self.up = False
+                        self.fault = f"cannot open: {e}"
                         if self._final_failure:  # a file: no retry, this camera ends here
                             self.error = str(e)
                             log.error("camera %s: %s", self.name, e)
@@ -571,6 +573,7 @@ class _CameraWorker:
                 except Exception as e:  # a driver that raises is closed and opened again
                     self.failures += 1
                     self.up = False
+                    self.fault = f"read failed: {e}"
                     if getattr(self.src, "retry_open", True) is False:
                         # a file: opening it again would play it again from its first frame,
                         # for ever if the fault is in the file; this camera ends here instead
@@ -605,6 +608,7 @@ class _CameraWorker:
                     if time.monotonic() - self.last_frame_mono > self.cfg.read_timeout_s:
                         self.up = False
                     continue
+                self.fault = None
                 due_ns = None
                 if p.data_time and "pts_ns" in f.meta:
                     # replay: the file's own time, identical on every run; the source's own stamp
@@ -820,6 +824,10 @@ class _CameraWorker:
         return {"frames": self.frames, "failures": failures + df, "reconnects": reconnects + dr,
                 "up": self.up, "ended": self.ended, "drops": self.pipe._sync_box.drops.get(self.name, 0),
                 "out_of_order": self.out_of_order, "reanchors": self.reanchors, "error": self.error,
+                # why it is down: its own last fault, else the driver's (a source that reconnects
+                # inside read, a webcam unplugged), else none known (no frame within read_timeout_s)
+                "down_reason": None if self.up else (self.error or self.read_fault or self.fault
+                                                     or (src_stats or {}).get("last_error") or None),
                 "uncalibrated_frames": self.uncalibrated,
                 "person_detections": _count(getattr(det, "detections", 0)),
                 "person_losses": _count(getattr(det, "losses", 0))}

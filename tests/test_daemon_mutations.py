@@ -1041,6 +1041,50 @@ def test_the_scrape_exports_each_cameras_person_detector_runs_and_losses():
     assert "camera cam02: up, reconnects 0" in lines
 
 
+def test_mocapd_status_says_why_a_camera_or_a_sink_is_down():
+    """"camera cam0: DOWN" and "sink arm: connected 0, errors 22" said nothing of why: the
+    reason was only in the log (a webcam's first open warning; its repeats at debug). The
+    camera's last open/read fault (else its driver's) and the sink's last error are exported
+    while it is down, and `mocapd status` prints them."""
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    stats = {"cameras": {"cam0": {"up": False, "down_reason": "cannot open: /dev/video0: no such device"},
+                         "cam1": {"up": False}, "cam2": {"up": True, "down_reason": None}},
+             "sinks": {"arm": {"connected": False, "errors": 3, "last_error": "DeviceNotAvailable: /dev/ttyACM0: "
+                               "Permission denied"},
+                       "head": {"connected": True, "errors": 1, "last_error": "DeviceIOError: old"},
+                       "vmc": {"errors": 0, "last_error": ""}}}
+    text = generate_latest(PipelineMetrics(lambda: stats).registry).decode()
+    lines = format_status(parse_exposition(text)).splitlines()
+    assert "camera cam0: DOWN (cannot open: /dev/video0: no such device), reconnects 0" in lines
+    assert "camera cam1: DOWN, reconnects 0" in lines and "camera cam2: up, reconnects 0" in lines
+    arm = next(x for x in lines if x.startswith("sink arm:"))
+    assert arm.endswith("; not connected: DeviceNotAvailable: /dev/ttyACM0: Permission denied"), arm
+    assert "not connected" not in next(x for x in lines if x.startswith("sink head:"))
+
+
+def test_a_cameras_stats_say_why_it_is_down():
+    """_CameraWorker.stats()["down_reason"]: its own fault first, else its driver's last error;
+    None while up."""
+    from types import SimpleNamespace
+
+    from mocapd.daemon.pipeline import _CameraWorker
+
+    w = _CameraWorker.__new__(_CameraWorker)
+    w.failures = w.reconnects = w.frames = w.out_of_order = w.reanchors = w.uncalibrated = 0
+    w.up, w.ended, w.error, w.read_fault, w.fault, w.name = False, False, None, None, "read failed: gone", "cam0"
+    w.pipe = SimpleNamespace(_sync_box=SimpleNamespace(drops={}))
+    w.detector = None
+    w.src = SimpleNamespace(stats={"failures": 1, "reconnects": 0, "last_error": "VIDIOC_DQBUF: No such device"})
+    assert w.stats()["down_reason"] == "read failed: gone"
+    w.fault = None
+    assert w.stats()["down_reason"] == "VIDIOC_DQBUF: No such device"
+    w.up = True
+    assert w.stats()["down_reason"] is None
+
+
 def test_a_cameras_stats_count_its_person_detectors_runs_and_losses():
     """_CameraWorker.stats() reads the detector's own counters; a detector without them counts 0."""
     from types import SimpleNamespace
