@@ -1118,6 +1118,9 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
             o = o.model_copy(update={"dbc": str(_resolve(base, o.dbc))})
             if check_files and o.enabled:
                 _check_dbc(o, ("outputs", i), probs)
+        if o.estop_input:  # (relative: to the config file's folder, as every path of a config; it
+            # was read against the working directory, "/" under the shipped unit)
+            o = o.model_copy(update={"estop_input": str(_resolve(base, o.estop_input))})
         out.append(o)
         if check_files and o.enabled and o.estop_input and o.estop_input_mode == "exists":
             if why := _estop_file_problem(Path(o.estop_input)):

@@ -932,3 +932,18 @@ def test_check_config_refuses_a_rig_calibration_of_intrinsics_only(tmp_path):
     ((line, k, msg),) = problems(write(tmp_path, two))
     assert k == "rig.calibration" and "intrinsics only" in msg and "cam0, cam1" in msg, msg
     load_config(write(tmp_path, CAMERA + '[rig]\ncalibration = "i.toml"\n'))
+
+
+def test_a_relative_estop_input_is_the_config_folders_as_every_path_of_a_config(tmp_path, monkeypatch):
+    """`estop_input = "ESTOP"` was read against the working directory (/ under the shipped
+    unit), unlike every other path of a config: a `touch ESTOP` beside the config never
+    tripped the e-stop. It resolves against the config file's folder now."""
+    from mocapd.daemon.config import load_config
+
+    d = tmp_path / "etc"
+    d.mkdir()
+    (d / "arm.toml").write_text('[[outputs]]\nkind = "maestro"\nport = "loop://"\nestop_input = "ESTOP"\n'
+                                '[[outputs.channels]]\nname = "a"\nindex = 0\njoint = "l_elbow"\nunit = "us"\n'
+                                'neutral = 1500.0\nmin = 1000.0\nmax = 2000.0\nmax_speed = 800.0\n')
+    monkeypatch.chdir(tmp_path)
+    assert load_config(d / "arm.toml").outputs[0].estop_input == str(d / "ESTOP")
