@@ -61,3 +61,11 @@ class DatasetUnavailable(MocapError):
 
 class SafetyError(MocapError):
     """A command was refused by the output safety layer."""
+
+
+def fault_key(e: BaseException) -> str:
+    """What makes a fault the same fault again: its type and message with the numbers taken
+    out (attempt counts, waits, byte counts differ between repeats)."""
+    import re
+
+    return f"{type(e).__name__}: {re.sub(r'[0-9]+(?:[.][0-9]+)?', '#', str(e))}"

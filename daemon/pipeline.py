@@ -36,7 +36,6 @@ import functools
 import itertools
 import logging
 import queue
-import re
 import threading
 import time
 from collections.abc import Callable
@@ -48,7 +47,7 @@ import numpy as np
 
 from mocapd.daemon.config import CameraConfig, Config, live_notes
 from mocapd.daemon.control import PERSON_ACTIONS
-from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, RecordingError
+from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, RecordingError, fault_key
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
 from mocapd.fitting import rotations as rot
@@ -64,8 +63,6 @@ from mocapd.fitting.types import (
 )
 
 log = logging.getLogger(__name__)
-#: numbers in a fault's message (attempt counts, waits): a repeat of the fault differs only in them
-_DIGITS = re.compile(r"\d+(?:\.\d+)?")
 
 _POLL_S = 0.2  # how often idle stage threads look at their stop flags
 _DEAD_S = 0.5  # live multi-view: a camera silent this long no longer holds frame sets back
@@ -556,7 +553,7 @@ class _CameraWorker:
                         if isinstance(e, DeviceError):
                             # warned once per fault (a webcam not plugged in: every retry, ~360
                             # lines an hour); its repeats at debug, counted in the stats' failures
-                            fault = f"{type(e).__name__}: {_DIGITS.sub('#', str(e))}"  # (its attempt count varies)
+                            fault = fault_key(e)  # (its attempt count varies)
                             same, open_fault = fault == open_fault, fault
                             log.log(logging.DEBUG if same else logging.WARNING,
                                     "camera %s: cannot open (%s); retrying in %.1f s%s", self.name, e, backoff,

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from mocapd.daemon.config import FILE_OUTPUT_KINDS, command_range, numbered_name, output_file
-from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, SafetyError
+from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, SafetyError, fault_key
 from mocapd.drivers.outputs.safety import EstopLatch, SafetyLayer, check_wire
 from mocapd.drivers.outputs.skeleton import to_yup
 from mocapd.fitting.types import BodyPose
@@ -193,16 +193,26 @@ class EventSink(Sink):
 
     def _run(self) -> None:
         backoff = 0.1
+        open_fails, open_fault = 0, None  # failed opens in a row, the fault last warned about
         while not self._stop.is_set():
             if not self.connected:
                 try:
                     self._open()
                     self.connected, backoff = True, 0.1
                     self._open_failed = False
+                    if open_fails:
+                        log.info("sink %s: opened after %d failed attempt(s)", self.name, open_fails)
+                    open_fails, open_fault = 0, None
                 except (MocapError, OSError) as e:  # reported and retried, never fatal
                     self._open_failed = True
                     self._error(e)
-                    log.warning("sink %s: open failed (%s), retry in %.1f s", self.name, e, backoff)
+                    # warned once per fault (a port another program holds: every retry, ~720
+                    # lines an hour at the 5 s cap); its repeats at debug, counted in errors
+                    open_fails += 1
+                    fault = fault_key(e)
+                    same, open_fault = fault == open_fault, fault
+                    log.log(logging.DEBUG if same else logging.WARNING, "sink %s: open failed (%s), retry in %.1f s%s",
+                            self.name, e, backoff, "" if same else " (repeats logged at debug)")
                     self._stop.wait(backoff)
                     backoff = min(backoff * 2, self.reconnect_max_s)
                     continue

@@ -346,6 +346,43 @@ def test_an_event_sink_survives_a_fault_on_one_pose(caplog):
         s.stop(1.0)
 
 
+def test_an_event_sink_that_cannot_open_warns_once_per_fault(caplog):
+    """A sink whose open keeps failing (a port another program holds) logged a warning at
+    every retry, ~720 lines an hour at the 5 s cap. The first of a fault is a warning, its
+    repeats (the same message but for its numbers) debug, another fault a warning again, and
+    the open that works says after how many failed attempts."""
+    import logging
+
+    from mocapd.daemon.errors import DeviceNotAvailable
+    from mocapd.daemon.sinks import EventSink
+
+    class Busy(EventSink):
+        kind = "busy"
+
+        def __init__(self):
+            super().__init__("busy", reconnect_max_s=0.01)
+            self.tries = 0
+
+        def _open(self):
+            self.tries += 1
+            if self.tries <= 4:
+                raise DeviceNotAvailable(f"port 8479 taken (attempt {self.tries})")
+            if self.tries <= 6:
+                raise DeviceNotAvailable("permission denied")
+
+    s = Busy()
+    with caplog.at_level(logging.DEBUG, logger="mocapd.daemon.sinks"):
+        s.start()
+        try:
+            assert wait_for(lambda: s.connected)
+        finally:
+            s.stop(1.0)
+    fails = [r for r in caplog.records if "open failed" in r.getMessage()]
+    assert [r.levelno for r in fails] == [logging.WARNING] + [logging.DEBUG] * 3 + [logging.WARNING, logging.DEBUG]
+    assert any("opened after 6 failed attempt(s)" in r.getMessage() for r in caplog.records)
+    assert s.stats()["errors"] == 6
+
+
 # ----------------------------------------------------------------- WebSocket
 def ws_sink(**kw):
     (s,) = build_sinks([OutputConfig(kind="websocket", tcp_port=0, **kw)])
