@@ -6,6 +6,10 @@ from pathlib import Path
 
 from mocapd.daemon.config import RefineConfig
 
+#: the smallest job that still checkpoints, refines poses and evaluates (a few seconds on a CPU)
+TINY = {"iters": 6, "n_rays": 48, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 0,
+        "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
+
 
 def refine_cfg(tmp_path: Path, **kw) -> RefineConfig:
     """A CPU refine config whose queue lies in the test's folder (no nice, no GPU)."""

@@ -533,16 +533,13 @@ def test_a_reload_to_a_config_without_a_person_check_answers_the_request_naming_
     assert "reloaded before it was decided" in last["message"] and "calibrated rig" in last["message"]
 
 
-def test_a_next_in_progress_when_a_looped_file_starts_again_does_not_take_the_same_person_for_another():
-    """Live, `mocapd person --next` on the looping single-person demo said "switched" to a
-    person at the clip's start: the loop's wrap moved the one person in view further from where
-    the "next" had last seen them than its avoid radius, so they were taken for someone else.
-    A wrap is the same file's body: the "next" goes on from the person the start rule finds
-    there, and with nobody else in view it ends "kept"."""
+def _person_check_rig():
+    """A calibrated 4-view rig seeing person A, its detectors prepared, and ``check(ts, seq,
+    loop_pass=None)``: one set of every view through the loop note (with a ``loop_pass``, as
+    a looped file's frames carry it) and the person check."""
     from mocapd.daemon.pipeline import _View
     from mocapd.drivers.frame import Frame
 
-    A2 = body([1.0, 1.0, 0.3], 0)  # the clip's start: the same person a metre away
     world = World([A], dict.fromkeys(NAMES, 0))
     comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
     comp.make_detector, comp.association = world.make_detector, association
@@ -550,13 +547,27 @@ def test_a_next_in_progress_when_a_looped_file_starts_again_does_not_take_the_sa
     for w in pipe.workers.values():
         w.prepare()
 
-    def check(ts, seq, loop_pass):
+    def check(ts, seq, loop_pass=None):
         views = {}
         for n in NAMES:
-            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq, meta={"loop_pass": loop_pass})
+            meta = {} if loop_pass is None else {"loop_pass": loop_pass}
+            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq, meta=meta)
             views[n] = _View(f, pipe.workers[n].detector.process(f), None)
-        pipe._note_loop(views)
+        if loop_pass is not None:
+            pipe._note_loop(views)
         return pipe._check_person(views)
+
+    return world, pipe, check
+
+
+def test_a_next_in_progress_when_a_looped_file_starts_again_does_not_take_the_same_person_for_another():
+    """Live, `mocapd person --next` on the looping single-person demo said "switched" to a
+    person at the clip's start: the loop's wrap moved the one person in view further from where
+    the "next" had last seen them than its avoid radius, so they were taken for someone else.
+    A wrap is the same file's body: the "next" goes on from the person the start rule finds
+    there, and with nobody else in view it ends "kept"."""
+    A2 = body([1.0, 1.0, 0.3], 0)  # the clip's start: the same person a metre away
+    world, pipe, check = _person_check_rig()
 
     t0, dt = 10_000_000_000, 20_000_000
     check(t0, 0, 0)
@@ -576,24 +587,8 @@ def test_a_next_taken_at_a_looped_files_wrap_avoids_the_person_the_start_rule_fi
     "nobody is followed: nothing to switch from": the wrap had forgotten the person for that
     set. It now waits for the start rule to find them at the file's start and avoids them
     (one person: "kept")."""
-    from mocapd.daemon.pipeline import _View
-    from mocapd.drivers.frame import Frame
-
     A2 = body([1.0, 1.0, 0.3], 0)
-    world = World([A], dict.fromkeys(NAMES, 0))
-    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
-    comp.make_detector, comp.association = world.make_detector, association
-    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
-    for w in pipe.workers.values():
-        w.prepare()
-
-    def check(ts, seq, loop_pass):
-        views = {}
-        for n in NAMES:
-            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq, meta={"loop_pass": loop_pass})
-            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
-        pipe._note_loop(views)
-        return pipe._check_person(views)
+    world, pipe, check = _person_check_rig()
 
     t0, dt = 10_000_000_000, 20_000_000
     check(t0, 0, 0)
@@ -613,22 +608,7 @@ def test_a_next_on_sets_further_apart_than_lost_after_s_does_not_take_the_person
     the last set had seen them: past filter.lost_after_s the avoided person's radius fell back
     to 0.3 m, where a set that near gives it max_speed_mps x the time since (at most
     lost_after_s of it, as for the person followed)."""
-    from mocapd.daemon.pipeline import _View
-    from mocapd.drivers.frame import Frame
-
-    world = World([A], dict.fromkeys(NAMES, 0))
-    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
-    comp.make_detector, comp.association = world.make_detector, association
-    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
-    for w in pipe.workers.values():
-        w.prepare()
-
-    def check(ts, seq):
-        views = {}
-        for n in NAMES:
-            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq)
-            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
-        return pipe._check_person(views)
+    world, pipe, check = _person_check_rig()
 
     t0, dt = 10_000_000_000, int((pipe.cfg.filter.lost_after_s + 0.05) * 1e9)
     check(t0, 0)
@@ -644,23 +624,7 @@ def test_a_next_on_sets_further_apart_than_lost_after_s_does_not_take_the_person
 def test_a_next_whose_person_the_looped_files_start_does_not_show_ends_nobody_not_kept():
     """A wrap during a "next" and nobody two views agree on after it: the outcome said "kept"
     ("still following" nobody); it is "nobody", as the message says."""
-    from mocapd.daemon.pipeline import _View
-    from mocapd.drivers.frame import Frame
-
-    world = World([A], dict.fromkeys(NAMES, 0))
-    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
-    comp.make_detector, comp.association = world.make_detector, association
-    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
-    for w in pipe.workers.values():
-        w.prepare()
-
-    def check(ts, seq, loop_pass):
-        views = {}
-        for n in NAMES:
-            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq, meta={"loop_pass": loop_pass})
-            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
-        pipe._note_loop(views)
-        return pipe._check_person(views)
+    world, pipe, check = _person_check_rig()
 
     t0, dt = 10_000_000_000, 20_000_000
     check(t0, 0, 0)

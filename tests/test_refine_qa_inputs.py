@@ -18,12 +18,10 @@ pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed
 from mocapd.daemon.errors import RecordingError  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from refine_helpers import refine_cfg, toy_scene_file  # noqa: E402
+from refine_helpers import TINY, refine_cfg, toy_scene_file  # noqa: E402
 
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
-TINY = {"iters": 6, "n_rays": 48, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 0,
-        "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
 
 
 @pytest.fixture(scope="module")
