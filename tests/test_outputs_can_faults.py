@@ -228,6 +228,20 @@ def test_an_odrive_without_heartbeat_reading_resumes_from_its_estimate_now_not_a
         fake.close()
 
 
+def _into_closed_loop(s, fake) -> float:
+    """One second of ticks on the bent pose, the fake ODrive's heartbeats every 0.1 s, until
+    every node is in closed loop; the tick time reached."""
+    t = 0.0
+    for k in range(100):
+        s.submit(BENT)
+        s._tick(t)
+        if k % 10 == 0:
+            fake.pump(estimates=False)
+        t += 0.01
+    assert wait_for(lambda: set(fake.state.values()) == {odrive.AXIS_STATE_CLOSED_LOOP})
+    return t
+
+
 def test_an_e_stop_idle_that_does_not_reach_a_node_is_sent_again_until_its_heartbeat_says_idle(request, caplog):
     """The e-stop's Set_Axis_State IDLE went out once. One lost on its way (a TX queue flushed at
     a bus-off, a node busy rebooting its CAN) left that node in closed loop, holding its last
@@ -236,14 +250,7 @@ def test_an_e_stop_idle_that_does_not_reach_a_node_is_sent_again_until_its_heart
     fake = FakeOdrive(chan, [1, 2])
     s = sink_on("odrive", chan)
     try:
-        t = 0.0
-        for k in range(100):
-            s.submit(BENT)
-            s._tick(t)
-            if k % 10 == 0:
-                fake.pump(estimates=False)
-            t += 0.01
-        assert wait_for(lambda: set(fake.state.values()) == {odrive.AXIS_STATE_CLOSED_LOOP})
+        t = _into_closed_loop(s, fake)
         fake.lose_idle = 3  # the first three IDLE requests are lost
         with caplog.at_level(logging.WARNING, logger="mocapd"):
             s.latch.trip("test")
@@ -631,14 +638,7 @@ def test_a_stop_s_idle_that_does_not_reach_a_node_is_sent_again_before_the_link_
 
     hb = threading.Thread(target=heartbeats, daemon=True)
     try:
-        t = 0.0
-        for k in range(100):
-            s.submit(BENT)
-            s._tick(t)
-            if k % 10 == 0:
-                fake.pump(estimates=False)
-            t += 0.01
-        assert wait_for(lambda: set(fake.state.values()) == {odrive.AXIS_STATE_CLOSED_LOOP})
+        _into_closed_loop(s, fake)
         fake.lose_idle = 1
         hb.start()
         with caplog.at_level(logging.WARNING, logger="mocapd"):
