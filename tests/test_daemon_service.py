@@ -50,6 +50,12 @@ enabled = false
 """
 
 
+#: a config's hardware output (a Maestro on loop://, one channel), for the tests of a daemon that drives hardware
+MAESTRO_ARM = ('\n[[outputs]]\nkind = "maestro"\nname = "arm"\nport = "loop://"\n'
+               '[[outputs.channels]]\nname = "e"\nindex = 0\njoint = "l_elbow"\nangle = "euler_y"\n'
+               'unit = "us"\noffset = 1500.0\nneutral = 1500.0\nmin = 1000.0\nmax = 2000.0\nmax_speed = 1500.0\n')
+
+
 @pytest.fixture(autouse=True)
 def _runtime_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(tmp_path / "run"))
@@ -1030,9 +1036,7 @@ def test_a_shell_daemon_beside_the_running_service_refuses_to_drive_hardware(tmp
     monkeypatch.delenv("MOCAPD_RUNTIME_DIR")
     monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))
-    hw = ('\n[[outputs]]\nkind = "maestro"\nname = "arm"\nport = "loop://"\n'
-          '[[outputs.channels]]\nname = "e"\nindex = 0\njoint = "l_elbow"\nangle = "euler_y"\n'
-          'unit = "us"\noffset = 1500.0\nneutral = 1500.0\nmin = 1000.0\nmax = 2000.0\nmax_speed = 1500.0\n')
+    hw = MAESTRO_ARM
     rig = FakeRig(fps=100)
     svc = Service(write_cfg(tmp_path / "hw.toml", extra=hw), make_components(rig), Notifier(env={}))
     guard = threading.Timer(10.0, kill, (signal.SIGTERM,))  # a daemon that starts after all ends
@@ -1076,9 +1080,7 @@ def test_hardware_without_a_control_socket_is_refused(tmp_path, monkeypatch, cap
 
     deep = tmp_path / ("d" * 60) / ("e" * 60)
     monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(deep))
-    hw = ('\n[[outputs]]\nkind = "maestro"\nname = "arm"\nport = "loop://"\n'
-          '[[outputs.channels]]\nname = "e"\nindex = 0\njoint = "l_elbow"\nangle = "euler_y"\n'
-          'unit = "us"\noffset = 1500.0\nneutral = 1500.0\nmin = 1000.0\nmax = 2000.0\nmax_speed = 1500.0\n')
+    hw = MAESTRO_ARM
     rig = FakeRig(fps=100)
     svc = Service(write_cfg(tmp_path / "hw.toml", extra=hw), make_components(rig), Notifier(env={}))
     guard = threading.Timer(10.0, kill, (signal.SIGTERM,))  # a daemon that starts after all ends
