@@ -481,7 +481,11 @@ class StreamingFitter:
             if rms > REINIT_RMS_M:
                 fd2 = FrameData(X, conf, views, shape_prior=sp)
                 st2, fk2 = self._solve(self._kama(X, conf, timings), fd2)
-                if self._rms(st2, fk2, X, conf) < rms:  # else the warm start stays: it fits better
+                # kept if its loss on the frame (data and priors; the temporal term would favour
+                # the warm fit) is lower, else the warm start stays. Not the keypoint RMS alone:
+                # a face mixed up left for right (two views) turns KAMA's head 120-180 deg, far
+                # past its limits, at a few cm of RMS, and that fit was kept for being 1 cm closer
+                if self._loss(st2, fd2) < self._loss(st, fd2):
                     st, fk, fd = st2, fk2, fd2
         if gated is not None:  # the runs of the keypoints gated first go on, the others end
             self._gated_run = np.where(first, self._gated_run + 1, 0)
@@ -595,6 +599,11 @@ class StreamingFitter:
         r = self.kama(X, conf, betas=self._betas)
         timings["kama"] = timings.get("kama", 0.0) + (time.perf_counter() - t) * 1e3
         return FitState(r.pose_aa, self._betas.copy(), r.scale, r.trans)
+
+    def _loss(self, st: FitState, fd: FrameData) -> float:
+        """The refinement's loss at ``st`` on ``fd`` (what the solver minimises)."""
+        ref = self._refiner_fixed if (self._shape_fixed and self._refiner_fixed) else self.refiner
+        return float(ref.evaluate(ref.pack(st), fd, betas_fixed=st.betas, jac=False)[0])
 
     def _residuals(self, st: FitState, fk, X) -> np.ndarray:
         """(26,) distance of the fitted body's keypoints to X (metres)."""

@@ -497,3 +497,30 @@ def test_keypoints_no_body_can_reach_neither_track_nor_move_the_pose(toy, bad):
         assert p.tracking != "lost" and np.linalg.norm(p.keypoints_m - kp.xyz_m, axis=1).mean() < 0.01
     assert np.isfinite(f.betas).all() and np.abs(f.betas).max() < 1.0
 
+
+
+def test_a_reinit_is_kept_by_the_frames_loss_not_its_keypoint_rms():
+    """A warm fit above REINIT_RMS_M is redone from KAMA, and the two are compared on the
+    frame's loss (data and priors, no temporal term), not on the 3D keypoint RMS alone. A
+    face whose left and right are mixed up (two views' triangulation; no head-top keypoint)
+    gives KAMA's head Kabsch a head turned 120-180 deg, far past the head's joint limits:
+    the face points lie within a few cm of the head joint, so that fit's RMS could still be
+    the lower one, and the head flipped for a frame (the Pose2Sim demo's cam01 + cam02:
+    150 deg on one frame, the root 85 deg)."""
+    from mocapd.fitting import load_body_model
+
+    body = load_body_model("open")
+    f = StreamingFitter(body, FittingConfig(iters=5, solver="lm", fit_shape=False))
+    kp0 = body.keypoints(np.zeros((24, 3)), None, np.array([[0.0, 0.0, 3.0]]), 1.0)[0]
+    conf = np.ones(26)
+    conf[[17, 22, 23]] = 0  # head top and small toes: not detected
+    heads = []
+    for sigma, seed in ((0.04, 11), (0.06, 9), (0.04, 0), (0.06, 2)):
+        f.reset()
+        f.fit(Keypoints3D(timestamp_ns=0, xyz_m=kp0, conf=conf, frame="camera:c"))
+        x = kp0.copy()
+        x[[1, 2, 3, 4]] = x[[2, 1, 4, 3]]  # eyes and ears, left for right
+        x[5:] += np.random.default_rng(seed).normal(0, sigma, (26, 3))[5:]  # warm RMS above 6 cm
+        p = f.fit(Keypoints3D(timestamp_ns=1, xyz_m=x, conf=conf, frame="camera:c"))
+        heads.append(np.degrees(np.linalg.norm(p.pose_aa[15])))
+    assert max(heads) < 45, heads
