@@ -601,9 +601,14 @@ class StreamingFitter:
         return FitState(r.pose_aa, self._betas.copy(), r.scale, r.trans)
 
     def _loss(self, st: FitState, fd: FrameData) -> float:
-        """The refinement's loss at ``st`` on ``fd`` (what the solver minimises)."""
+        """The refinement's loss at ``st`` on ``fd`` (what the solver minimises): the
+        configured solver's own kernel with no iterations (nothing else compiled: the
+        reference ``evaluate``'s limit kernel is never warmed), the numpy path's on it."""
         ref = self._refiner_fixed if (self._shape_fixed and self._refiner_fixed) else self.refiner
-        return float(ref.evaluate(ref.pack(st), fd, betas_fixed=st.betas, jac=False)[0])
+        if self._numpy:
+            return float(ref.evaluate(ref.pack(st), fd, betas_fixed=st.betas, jac=False)[0])
+        solve = ref.solve_lm if self.cfg.solver == "lm" else ref.solve_adam
+        return float(solve(st, fd, iters=0)[1].cost_init)
 
     def _residuals(self, st: FitState, fk, X) -> np.ndarray:
         """(26,) distance of the fitted body's keypoints to X (metres)."""
