@@ -127,6 +127,16 @@ HINGE: dict[int, tuple[int, int, tuple[float, float, float]]] = {
     _J["l_shoulder"]: (_H["l_elbow"], _H["l_wrist"], (0.0, -1.0, 0.0)),
     _J["r_shoulder"]: (_H["r_elbow"], _H["r_wrist"], (0.0, 1.0, 0.0)),
 }
+# A head set fitted without the head top is not used when the head's up (model y) is more
+# than 90 deg from the thorax's (cos below this): nose, eyes and ears lie nearly in one plane,
+# so a face mixed up left for right fits a head turned upside down. Pose2Sim demo, KAMA alone:
+# cam01+cam02, all 24 frames with the head's local rotation 90-179 deg: cos -0.05 to -0.99,
+# the other 76 frames 0.72 or more; 3 views: 10 frames 107-177 deg at -0.33 to -0.99, the
+# rest 0.46 or more; 4 views 0.94 or more. Neck and head together bend 45 deg (AAOS; the
+# prior's limits), so a real head stays within ~60 deg (cos 0.5); turning it leaves its up.
+_HEAD_UP_MIN_COS = 0.0
+_HEAD_JOINT = _J["head"]
+_HEAD_TOP = _H["head"]
 # Below sin(bend) = 0.1 the hinge twist is not used (straight limb: twist really ambiguous),
 # fully used above 0.3, blended in between.
 _HINGE_SIN = (0.1, 0.3)
@@ -584,6 +594,12 @@ class Kama:
                 else:
                     R[r] = swing_between(va[None], vb[None])[0][0]
                 ok[r] = True
+        # an upside-down face fit without the head top: the parent's orientation (see
+        # _HEAD_UP_MIN_COS)
+        rh, rt = row_of.get(_HEAD_JOINT), row_of.get(thorax)
+        if (rh is not None and rt is not None and ok[rh] and full[rt] and c[_HEAD_TOP] <= 0
+                and R[rt][:, 1] @ R[rh][:, 1] < _HEAD_UP_MIN_COS):  # fmt: skip
+            ok[rh] = False
         return R, ok
 
     def _hinge(self, oc, L, a_, good, Gp, d_rest, X, Xbar, c) -> None:
@@ -1053,6 +1069,17 @@ def _kama_kernel(x, conf, min_conf, Xbar, o, q, fk, kab_joint, kab_idx, kab_w, f
                 else:
                     _swing_into(ba, bb, Rk[r], bv)
                 okk[r] = True
+    # Without the head top, a head fit whose up (model y) is more than 90 deg from the
+    # thorax's is a face mixed up left for right, not a head pose: the parent's orientation
+    # (see _HEAD_UP_MIN_COS).
+    if r_tho >= 0 and full[r_tho] and c[_HEAD_TOP] <= 0:
+        for r in range(nk):
+            if kab_joint[r] == _HEAD_JOINT and okk[r]:
+                up = 0.0
+                for cc in range(3):
+                    up += Rk[r_tho, cc, 1] * Rk[r, cc, 1]
+                if up < _HEAD_UP_MIN_COS:
+                    okk[r] = False
     # FILL: missing keypoints of a rigid set predicted from its Kabsch fit
     Xf = X.copy()
     cl = c.copy()

@@ -285,3 +285,45 @@ def test_kama_refuses_what_the_body_model_would(toy, args, msg):
         kama(toy, a["kp3d"], a["conf"], a["betas"])
     aa, s, t = kama(toy, toy.rest_keypoints(), np.ones(26), np.r_[np.ones(3), np.zeros(9)])  # zero extras: fine
     assert np.isfinite(aa).all() and s > 0
+
+
+def _face_mirrored(toy, yaw_head=0.0):
+    """A standing pose (head turned yaw_head rad about its own up axis) with the head top
+    missing and the face mixed up left for right (eyes and ears swapped), as two views
+    triangulate it on the Pose2Sim demo."""
+    th = np.zeros((24, 3))
+    th[0] = (0.0, 0.4, 0.0)
+    th[J["head"]] = (0.0, yaw_head, 0.0)
+    kp = toy.keypoints(th.reshape(1, 72), None, [0, 0, 3.0])[0]
+    conf = np.ones(26)
+    conf[H["head"]] = 0.0
+    mir = kp.copy()
+    for a, b in (("l_eye", "r_eye"), ("l_ear", "r_ear")):
+        mir[[H[a], H[b]]] = kp[[H[b], H[a]]]
+    return kp, mir, conf
+
+
+def test_mirrored_face_without_head_top_keeps_the_head_upright(toy, K):
+    """Without the head top the face (nose, eyes, ears: nearly one plane) fits a head turned
+    upside down as well as the real one; a face mixed up left for right gave KAMA's head a
+    160-180 deg local rotation. Such a head-set fit (its up more than 90 deg from the
+    thorax's) is not used: the head keeps its parent's orientation, undetermined."""
+    twin = Kama(toy, warm=False)
+    twin.set_numpy(True)  # the compiled kernel's plain-Python twin
+    _, mir, conf = _face_mirrored(toy)
+    rs = [k(mir, conf) for k in (K, K.call_reference, twin)]
+    for r in rs:
+        assert np.degrees(np.linalg.norm(r.pose_aa[J["head"]])) < 1e-6
+        assert not r.determined[J["head"]]
+        assert r.determined[J["neck"]]
+        np.testing.assert_allclose(r.pose_aa, rs[0].pose_aa, atol=1e-9)
+    # a real head turn without the head top is still followed
+    kp, _, conf = _face_mirrored(toy, yaw_head=1.2)
+    for k in (K, K.call_reference, twin):
+        r = k(kp, conf)
+        assert r.determined[J["head"]]
+        assert np.degrees(np.linalg.norm(r.pose_aa[J["head"]])) == pytest.approx(68.8, abs=3)
+    # with the head top the face set is used as it is (nothing to decide between)
+    _, mir, conf = _face_mirrored(toy)
+    conf[H["head"]] = 1.0
+    assert K(mir, conf).determined[J["head"]]
