@@ -97,7 +97,13 @@ def _require_torch() -> None:
 
 
 def main(args) -> int:
-    from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, job_state, status_lines
+    from mocapd.daemon.refine_queue import (
+        RefineQueue,
+        RefineWorker,
+        job_state,
+        status_lines,
+        waits_for_room,
+    )
 
     cfg = _cfg(args)
     if args.target == "status":
@@ -111,7 +117,8 @@ def main(args) -> int:
         st = q.read_status()
         for j in q.jobs():
             state = job_state(st, j)
-            note = "\n           resumes when a worker starts" if state != j.state else ""
+            note = ("" if state == j.state else "\n           the worker is waiting for room and will resume it"
+                    if waits_for_room(st) else "\n           resumes when a worker starts")
             print(f"  {state:<8} {j.id}  {j.input}" + (f"\n           {j.error}" if j.error else "") + note)
         return 0
     if args.target == "submit":
@@ -134,8 +141,8 @@ def main(args) -> int:
             pick_device(cfg.device, "--device" if args.device else "refine.device")
         w = RefineWorker(cfg)
         with _stop_on_signals(w.stop):
-            n = w.run(once=args.once)
-        print(f"refine worker: {n} job(s)")
+            w.run(once=args.once)
+        print(f"refine worker: {w.tally['done']} done, {w.tally['failed']} failed, {w.left()} left queued")
         return 0
     # foreground job
     _require_torch()

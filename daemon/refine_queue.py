@@ -304,11 +304,17 @@ def _runs_now(st: dict, job_id: str | None = None) -> bool:
             and _worker_alive(st) is not False)
 
 
+def waits_for_room(st: dict) -> bool:
+    """Whether the status says a live worker is waiting for disk space (its jobs stay queued)."""
+    return st.get("state") == "waiting" and _worker_alive(st) is not False
+
+
 def job_state(st: dict, job: Job) -> str:
     """A job's state as a user should read it: a job left in running/ that no live worker
-    runs (stopped by SIGTERM, or its worker died) is "stopped" (the next worker resumes it)."""
+    runs (stopped by SIGTERM, or its worker died) is "stopped" (the next worker resumes it);
+    one whose live worker waits for disk space is "waiting" (that worker resumes it)."""
     if job.state == "running" and not _runs_now(st, job.id):
-        return "stopped"
+        return "waiting" if waits_for_room(st) else "stopped"
     return job.state
 
 
@@ -328,9 +334,11 @@ def status_lines(queue_dir: str | Path) -> list[str]:
     except (TypeError, ValueError):
         age = "? s ago"
     state = st.get("state", "?")
-    alive = _worker_alive(st) if state in ("idle", "running") else None
+    alive = _worker_alive(st) if state in ("idle", "running", "waiting") else None
     if alive is False:
         state = f"not running (it was {state}; died or was killed)"
+    elif state == "waiting":
+        state = "waiting for room"
     lines = [f"refine: worker {state} (pid {st.get('pid', '?')}, {age}), "
              f"pending {c.get('pending', 0)}, running {c.get('running', 0)}, done {c.get('done', 0)}, "
              f"failed {c.get('failed', 0)}"]
@@ -344,6 +352,8 @@ def status_lines(queue_dir: str | Path) -> list[str]:
                  if r.get("photo_first") is not None else "")  # (a status of an older worker has none)
         lines.append(f"refine: last {r.get('job')}: PSNR {_num(r.get('psnr_box_db'), '.1f')} dB, "
                      f"pose change {_num(r.get('mean_joint_mm'), '.1f')} mm{photo}")
+    if st.get("state") == "waiting" and alive is not False and st.get("waiting"):
+        lines.append(f"refine: {st['waiting']}; trying again every {QUEUE_RETRY_S:.0f} s")
     f = st.get("last_failure")
     if isinstance(f, dict):
         lines.append(f"refine: last failure {f.get('job')}: {f.get('error')}")
@@ -474,6 +484,7 @@ class RefineWorker:
         self.queue = queue or RefineQueue(cfg.queue_dir)
         self.backend = backend
         self.stop = threading.Event()
+        self.tally = {"done": 0, "failed": 0}  # what this worker's run() did with the jobs it took
 
     def _progress(self, job: Job):
         def cb(step: int, total: int, info: dict) -> None:
@@ -586,7 +597,7 @@ class RefineWorker:
                             if self.stop.is_set():
                                 break
                             log.info("resuming interrupted job %s", job.id)
-                            self.run_one(job)
+                            self._count(self.run_one(job))
                             n += 1
                         resumed = True
                         continue
@@ -597,7 +608,7 @@ class RefineWorker:
                             break
                         self.stop.wait(poll_s)
                         continue
-                    self.run_one(job)
+                    self._count(self.run_one(job))
                     n += 1
                 except (OSError, _StorageFull) as e:  # a full disk (the queue's files, a job's): jobs stay put
                     from mocapd.fitting.anerf import free_space
@@ -609,7 +620,18 @@ class RefineWorker:
                     if once:
                         raise MocapError(f"{why}: make room and start the worker again") from e
                     log.error("%s; trying again in %.0f s", why, max(poll_s, QUEUE_RETRY_S))
+                    # (`refine status`: a job in running/ is waiting for this live worker, not stopped)
+                    self.queue.write_status(state="waiting", job=None, waiting=why, pid=os.getpid(),
+                                            host=socket.gethostname())
                     self.stop.wait(max(poll_s, QUEUE_RETRY_S))
                     resumed = False  # (the job it was at is in running/ again: resumed first)
-            self.queue.write_status(state="stopped", job=None)
+            self.queue.write_status(state="stopped", job=None, waiting=None)
         return n
+
+    def _count(self, job: Job) -> None:
+        if job.state in self.tally:
+            self.tally[job.state] += 1
+
+    def left(self) -> int:
+        """Jobs still queued (pending, or stopped in running/ to be resumed)."""
+        return len(self.queue.jobs("pending")) + len(self.queue.jobs("running"))

@@ -146,3 +146,92 @@ def test_refine_status_is_a_query_and_creates_no_queue(tmp_path, capsys):
     (tmp_path / "q").mkdir()  # an empty queue folder: still nothing made in it (review)
     assert cli_refine.main(p.parse_args(["status", "-c", str(toml)])) == 0
     assert list((tmp_path / "q").iterdir()) == []
+
+
+class _DiskFull:
+    """A full disk the first time (a checkpoint that does not fit), then room."""
+
+    def __init__(self):
+        self.calls = 0
+
+    def run(self, job, out_dir, progress, should_stop=None):
+        self.calls += 1
+        if self.calls == 1:
+            e = OSError(28, "No space left on device")
+            e.storage_fault = True
+            raise e
+        return {"finished": True, "report": {}, "files": {}}
+
+
+class _Wait:
+    """The worker's stop event with a simulated clock: each wait (the 30 s retry) runs
+    ``during`` instead of sleeping; the second stops the worker."""
+
+    def __init__(self, during):
+        self.during, self.waits, self._set = during, [], False
+
+    def is_set(self):
+        return self._set
+
+    def set(self):
+        self._set = True
+
+    def wait(self, s):
+        self.waits.append(s)
+        self.during()
+        if len(self.waits) > 1:
+            self._set = True
+        return self._set
+
+
+def test_a_job_waiting_for_disk_space_is_listed_as_waiting_not_stopped(tmp_path, capsys):
+    """A live worker waiting for room (its 30 s retry) listed its job as "stopped … resumes
+    when a worker starts"; and its end line counted jobs that were not done as handled."""
+    import argparse
+
+    from mocapd.daemon import cli_refine
+
+    cfg = refine_cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(_recording(tmp_path))
+    toml = tmp_path / "refine.toml"
+    toml.write_text(f'[refine]\nqueue_dir = "{q.dir}"\n')
+    p = argparse.ArgumentParser()
+    cli_refine.add_arguments(p)
+    seen = []
+
+    def status():
+        capsys.readouterr()
+        assert cli_refine.main(p.parse_args(["status", "-c", str(toml)])) == 0
+        seen.append(capsys.readouterr().out)
+
+    w = RefineWorker(cfg, q, backend=_DiskFull())
+    w.stop = _Wait(status)
+    w.run()
+    out = seen[0]  # during the first wait: the disk was full
+    assert "refine: worker waiting for room" in out and "No space left" in out, out
+    line = next(x for x in out.splitlines() if job.id in x and x.startswith("  "))  # the job list
+    assert line.split()[0] == "waiting", out
+    assert "resumes when a worker starts" not in out and "waiting for room and will resume it" in out, out
+    assert [j.id for j in q.jobs("done")] == [job.id]  # resumed after the wait, and done
+    assert "refine: worker idle" in seen[1], seen[1]
+
+
+def test_the_workers_end_line_counts_jobs_done_failed_and_left(tmp_path, capsys, monkeypatch):
+    """"refine worker: N job(s)" counted a job stopped by SIGTERM (left queued) as handled."""
+    import argparse
+
+    from mocapd.daemon import cli_refine, refine_queue
+
+    b = _Progress(stop=True)
+    q, w = _worker(tmp_path, b)
+    q.submit(_recording(tmp_path))
+    q.submit(_recording(tmp_path, "b.mcap"))
+    monkeypatch.setattr(refine_queue, "RefineWorker", lambda cfg: w)
+    toml = tmp_path / "refine.toml"
+    toml.write_text(f'[refine]\nqueue_dir = "{q.dir}"\nbackend = "ray"\n')
+    p = argparse.ArgumentParser()
+    cli_refine.add_arguments(p)
+    assert cli_refine.main(p.parse_args(["worker", "--once", "-c", str(toml)])) == 0
+    out = capsys.readouterr().out
+    assert "refine worker: 0 done, 0 failed, 2 left queued" in out, out
