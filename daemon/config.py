@@ -1112,7 +1112,11 @@ def _check_outputs(data: dict, base: Config, probs: _Problems, check_files: bool
                 probs.add(("outputs", i, "interface"), f"unknown python-can interface {iface!r} (known: "
                           f"{', '.join(sorted(can.interfaces.VALID_INTERFACES))})")
         o = _valid(OutputConfig, raw)
-        if o is None:
+        if o is None:  # its errors come from the whole config; a dbc output's file is checked beside them
+            dbc, msg = raw.get("dbc"), raw.get("message")
+            if (check_files and kind == "dbc" and raw.get("enabled", True) is not False
+                    and isinstance(dbc, str) and dbc and "\0" not in dbc):
+                _dbc_message(_resolve(base, dbc), msg if isinstance(msg, str) else None, ("outputs", i), probs)
             continue
         if o.kind == "dbc" and o.dbc:
             o = o.model_copy(update={"dbc": str(_resolve(base, o.dbc))})
@@ -1347,27 +1351,36 @@ def _check_kind_keys(raw: dict, kind: str, loc: tuple, probs: _Problems) -> None
                 probs.add(loc + ("channels", j, "signal"), f"a {kind} output's channels have no signal (dbc only)")
 
 
-def _check_dbc(o: OutputConfig, loc: tuple, probs: _Problems) -> None:
-    """The DBC file is there, cantools reads it, and it has the message and the signals."""
-    p = Path(o.dbc)
+def _dbc_message(p: Path, message: str | None, loc: tuple, probs: _Problems):
+    """The DBC file is there, cantools reads it, and (``message`` given) it has that message:
+    the message, or None with the problem added."""
     if why := _unreadable(p):
         probs.add(loc + ("dbc",), why)
-        return
+        return None
     if not p.is_file():
         probs.add(loc + ("dbc",), f"DBC file not found: {p}")
-        return
+        return None
     import cantools
 
     try:
         db = cantools.database.load_file(str(p))
     except Exception as e:  # cantools raises its own parse error types (and OSError, UnicodeDecodeError)
         probs.add(loc + ("dbc",), f"cannot load DBC {p}: {e}")
-        return
+        return None
+    if message is None:
+        return None
     try:
-        msg = db.get_message_by_name(o.message)
+        return db.get_message_by_name(message)
     except KeyError:
-        probs.add(loc + ("message",), f"{p.name} has no message {o.message!r} "
+        probs.add(loc + ("message",), f"{p.name} has no message {message!r} "
                   f"(has {', '.join(sorted(m.name for m in db.messages))})")
+        return None
+
+
+def _check_dbc(o: OutputConfig, loc: tuple, probs: _Problems) -> None:
+    """The DBC file is there, cantools reads it, and it has the message and the signals."""
+    msg = _dbc_message(Path(o.dbc), o.message, loc, probs)
+    if msg is None:
         return
     names = {s.name for s in msg.signals}
     for j, c in enumerate(o.channels):

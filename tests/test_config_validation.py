@@ -947,3 +947,18 @@ def test_a_relative_estop_input_is_the_config_folders_as_every_path_of_a_config(
                                 'neutral = 1500.0\nmin = 1000.0\nmax = 2000.0\nmax_speed = 800.0\n')
     monkeypatch.chdir(tmp_path)
     assert load_config(d / "arm.toml").outputs[0].estop_input == str(d / "ESTOP")
+
+
+def test_a_dbc_output_without_channels_still_has_its_missing_dbc_file_reported(tmp_path):
+    """A dbc output with no [[outputs.channels]] reported only that: its missing DBC file
+    (and a message the file lacks) came out on the next check-config, one problem at a time."""
+    head = CAMERA + '[[outputs]]\nkind = "dbc"\nport = "v"\ninterface = "virtual"\n'
+    found = problems(write(tmp_path, head + 'dbc = "/nonexistent.dbc"\nmessage = "JointCmd"\n'))
+    keys = {k: msg for _line, k, msg in found}
+    assert "needs at least one [[outputs.channels]]" in keys.get("outputs[0]", ""), found
+    assert "DBC file not found: /nonexistent.dbc" in keys.get("outputs[0].dbc", ""), found
+    (tmp_path / "joint.dbc").write_text(DBC)
+    found = problems(write(tmp_path, head + 'dbc = "joint.dbc"\nmessage = "Nope"\n'))
+    assert [k for _line, k, _msg in found] == ["outputs[0]", "outputs[0].message"], found
+    off = head + 'enabled = false\ndbc = "/nonexistent.dbc"\nmessage = "JointCmd"\n'  # not needed when off
+    assert [k for _line, k, _msg in problems(write(tmp_path, off))] == ["outputs[0]"]
