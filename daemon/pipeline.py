@@ -2280,6 +2280,16 @@ class Pipeline:
         self._done.set()
         return ok
 
+    def output_losses(self) -> dict[str, str]:
+        """{output name: what it lost} of each file output that lost poses it was given (its
+        close failed on a full disk, or it dropped frames from memory meanwhile)."""
+        out = {}
+        for s in getattr(self, "_sinks", None) or []:
+            lost = getattr(s, "data_lost", None)
+            if lost is not None and (why := lost()):
+                out[s.name] = why
+        return out
+
     def _queue_refine(self) -> None:
         """A finished recording goes to the A-NeRF refinement queue (recording.queue_refine)."""
         path = getattr(self, "recording_file", None)

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -521,7 +522,7 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
                      getattr(pipe, "recording_file", None),
                      {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete,
                       "skipped": skipped, "skipped_depth": skipped_depth, "before_start": before_start, **timing,
-                      "gender": getattr(body, "gender", None)},
+                      "gender": getattr(body, "gender", None), "output_losses": pipe.output_losses()},
                      pipe.calibration_in_use())
 
 
@@ -706,6 +707,8 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         if st.get("errors") and st.get("last_error"):  # (why: a port held by a running daemon, ...)
             row += f"; last error: {st['last_error']}"
         rows.append((f"sink {name}", row))
+    for name, why in run.extra.get("output_losses", {}).items():
+        rows.append((f"output {name} lost data", why))
     for name, note in run.extra.get("incomplete", {}).items():
         rows.append((f"{name} ended early", note))
     for name, n in run.extra.get("skipped", {}).items():
@@ -780,4 +783,8 @@ def main(args) -> int:
     save_npz_deterministic(args.out_poses, results_to_arrays(run.results, run.cameras, gender=gender))
     print(format_table(summary_rows(run) + (synced.rows() if synced else [])))
     print(f"poses: {args.out_poses}" + (f"\nrecording: {run.recording}" if run.recording else ""))
+    if losses := run.extra.get("output_losses"):  # a take that lost frames is no success (exit status 1)
+        print("mocapd replay: " + "; ".join(f"output {n} lost data: {why}" for n, why in losses.items()),
+              file=sys.stderr)
+        return 1
     return 0

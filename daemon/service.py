@@ -285,6 +285,7 @@ class Service:
         self.should_exit = False
         self.force_exit = False
         self.sources_failed = False  # every source ended, some on a fault: run() returns 1
+        self.output_losses: dict[str, str] = {}  # file outputs that lost poses (a full disk): run() returns 1
         self.reload_requested = False
         self.estop_requested = False
         self._building_fanout = None  # the fan-out a build has made, before the pipeline is ours
@@ -359,7 +360,7 @@ class Service:
                     self.main_loop()
             finally:  # whatever happened: sinks to safe state, recording closed
                 ok = self.shutdown()
-        return 0 if ok and not self.sources_failed else 1
+        return 0 if ok and not self.sources_failed and not self.output_losses else 1
 
     @property
     def estop_latched(self) -> bool:
@@ -767,6 +768,8 @@ class Service:
             return True
         timeout = self.cfg.daemon.shutdown_timeout_s if self.cfg else 5.0
         ok = self.pipeline.stop(timeout=timeout, force=force)
+        losses = getattr(self.pipeline, "output_losses", None)  # (a reload's teardown too: said at the end)
+        self.output_losses.update(losses() if losses is not None else {})
         return ok
 
     def shutdown(self) -> bool:
@@ -804,8 +807,9 @@ class Service:
             self.preview = None
         self.notify.close()
         self._unfreeze()
-        log.log(logging.INFO if ok else logging.WARNING, "stopped in %.2f s%s", time.monotonic() - t0,
-                "" if ok else ", not everything stopped cleanly (see above)")
+        lost = "".join(f"; output {n} lost data: {why}" for n, why in self.output_losses.items())
+        log.log(logging.INFO if ok and not lost else logging.WARNING, "stopped in %.2f s%s%s", time.monotonic() - t0,
+                "" if ok else ", not everything stopped cleanly (see above)", lost)
         return ok
 
     def _unfreeze(self) -> None:

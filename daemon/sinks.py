@@ -80,6 +80,7 @@ class Sink:
         self.processed = 0
         self.errors = 0
         self.last_error = ""
+        self.close_loss: str | None = None  # a file sink whose close failed: what it says was lost
         self._rate = _RateMeter()
         self._faults_logged: set[tuple[str, type]] = set()
 
@@ -124,6 +125,19 @@ class Sink:
 
     def estop(self, reason: str = "estop") -> None:
         self.latch.trip(reason)
+
+    def data_lost(self) -> str | None:
+        """What a file output lost of the poses it was given (frames the disk refused at its
+        close, or dropped from memory while it refused them), or None; other sinks: None."""
+        if not self.keeps_every_pose:
+            return None
+        why = []
+        lost = self.stats().get("lost") or 0
+        if lost:
+            why.append(f"{lost} frames dropped from memory while the disk refused them")
+        if self.close_loss:
+            why.append(f"at its close: {self.close_loss}")
+        return "; ".join(why) or None
 
     def active_estop_input(self) -> str | None:
         """A hardware sink's e-stop input that is active now; other sinks have none."""
@@ -256,6 +270,8 @@ class EventSink(Sink):
             except Exception as e:  # noqa: BLE001 - reported (a file sink: where its take is)
                 self._error(e)
                 log.error("sink %s: close: %s", self.name, e)
+                if self.keeps_every_pose:  # (seen by Pipeline.output_losses: replay's and the daemon's exit)
+                    self.close_loss = str(e)
         self.connected = False
 
     def stats(self) -> dict:

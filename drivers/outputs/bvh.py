@@ -23,6 +23,7 @@ beyond, the oldest are counted as ``lost``) and the write is tried again every `
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import time
@@ -180,9 +181,13 @@ class BvhWriter:
         head += f"{0:0{_FRAMES_W}d}\n" + f"Frame Time: {self._grid.dt:12.8f}\n"
         self._head = head.encode("ascii")
         pending, self._pending = self._pending, []
-        for t, aa, J in pending:
-            self._emit(t, aa, J[0])
-        self._drain()
+        refused = None
+        for t, aa, J in pending:  # every one into memory, whatever the disk says of the first
+            try:
+                self._emit(t, aa, J[0])
+            except RecordingError as e:  # (the frames wait in memory: the drain below says so)
+                refused = refused or e
+        self._drain(force=refused is not None)
 
     def _append(self, data: bytes) -> None:
         """Append all of ``data``; on an error the file is cut back to its last whole part."""
@@ -333,12 +338,19 @@ class BvhWriter:
         """The rest onto disk and the file closed. Frames the disk still refuses are lost:
         RecordingError says how many (the file holds the whole frames before them)."""
         if self._f is None and self._pending:
-            self._create(force=True)
+            try:
+                self._create(force=True)
+            except RecordingError as e:
+                if self._f is None:  # the file could not be created
+                    raise RecordingError(f"{e}: {len(self._pending)} frames could not be written; "
+                                         "no file was written") from e
+                # (created, its writes refused: the frames are in memory, tried once more below)
         if self._f is None:
             return
         try:
             if self._grid is not None:
-                self._write_frames(self._grid.finish())
+                with contextlib.suppress(RecordingError):  # (in memory: the drain below says)
+                    self._write_frames(self._grid.finish())
             self._drain(force=True)
         except RecordingError as e:
             unsaved = len(self._buf)
