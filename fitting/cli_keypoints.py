@@ -255,7 +255,9 @@ def main(args) -> int:
     from mocapd.fitting.lifting import lift
     from mocapd.fitting.perception import PersonKeypointDetector
 
-    src = Path(args.input)
+    src = Path(args.input).expanduser()  # (~ as in --out: a quoted path keeps it, as does --camera-calib=~/...)
+    if args.camera_calib:
+        args.camera_calib = str(Path(args.camera_calib).expanduser())
     if not src.exists():
         log.error("input %s does not exist", src)
         return 2

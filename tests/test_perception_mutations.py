@@ -857,6 +857,26 @@ def test_keypoints_verb_marks_what_it_could_not_place_as_missing(tmp_path, monke
         assert np.isnan(z["kp2d"][t]).all() and np.isnan(z["kp3d"][t]).all() and np.isnan(z["rel_depth"][t]).all(), t
 
 
+def test_keypoints_verb_expands_a_tilde_in_its_input_and_calibration(tmp_path, monkeypatch, capfd):
+    """`mocapd keypoints ~/take --out ~/k.npz`: --out was expanded, the input was not
+    ("input ~/imgs does not exist"), nor --camera-calib."""
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.cli import main
+    from mocapd.fitting import perception
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setattr(perception, "PersonKeypointDetector", _ScriptedDetector)
+    monkeypatch.setattr(_ScriptedDetector, "script", ["body", "body"])
+    _image_folder(tmp_path, 2)
+    assert main(["keypoints", "~/imgs", "--out", "~/k.npz", "--hfov", "60"]) == 0, capfd.readouterr().err
+    assert np.load(tmp_path / "k.npz")["found"].tolist() == [True, True]
+    save_calibration({"imgs": CameraModel.from_fov("imgs", (1080, 1920), 60.0)}, tmp_path / "c.toml")
+    monkeypatch.setattr(_ScriptedDetector, "script", ["body", "body"])
+    assert main(["keypoints", "~/imgs", "--out", "~/k2.npz", "--camera-calib", "~/c.toml"]) == 0, \
+        capfd.readouterr().err
+    assert np.load(tmp_path / "k2.npz")["found"].tolist() == [True, True]
+
+
 def test_keypoints_verb_fails_on_a_missing_or_empty_input_saying_which(tmp_path, monkeypatch, capfd):
     from mocapd.daemon.cli import main
     from mocapd.fitting import perception
