@@ -21,6 +21,9 @@ line fitted to the second half of the samples (the first half is warm-up: model,
 kernels, buffers), and the frames and poses the daemon processed.
 
     .venv/bin/python bench/soak.py [--seconds 120] [--reload-s 30] [--csv samples.csv]
+
+Every listener is on a free port chosen per run (the metrics on port 0, found in the daemon's
+``metrics.url``), so two soaks can run on one machine.
 """
 
 from __future__ import annotations
@@ -39,14 +42,40 @@ import threading
 import time
 import urllib.request
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from mocapd.configs import CONFIG_DIR
+from mocapd.daemon.control import METRICS_URL_NAME
 
 EXAMPLES = CONFIG_DIR / "examples"  # the DBC output drives the shipped example's pan_tilt_head.dbc
 
-WS_PORT, PREVIEW_PORT, METRICS_PORT, VMC_PORT = 18479, 18478, 19478, 39541
+
+
+class Ports(NamedTuple):
+    """The soak's listeners: free ports chosen per run (two soaks on one machine clashed on
+    fixed ones); the metrics take any free port, read from the daemon's ``metrics.url``."""
+
+    ws: int
+    preview: int
+    vmc: int
+
+
+def free_ports() -> tuple[Ports, socket.socket]:
+    """Two free TCP ports (WebSocket output, preview; free now, bound by the daemon moments
+    later) and the soak's VMC receiver, bound here (its port is the VMC output's target)."""
+    tcp = [socket.socket() for _ in range(2)]
+    try:
+        for t in tcp:  # (both held at once: two different ports)
+            t.bind(("127.0.0.1", 0))
+        ws, preview = (t.getsockname()[1] for t in tcp)
+    finally:
+        for t in tcp:
+            t.close()
+    vmc = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vmc.bind(("127.0.0.1", 0))
+    return Ports(ws, preview, vmc.getsockname()[1]), vmc
 
 
 def _channel(joint: str, index: int, unit: str, neutral: float, lo: float, hi: float, extra: str = "") -> str:
@@ -55,8 +84,9 @@ def _channel(joint: str, index: int, unit: str, neutral: float, lo: float, hi: f
             f"max_speed = 1000.0\n{extra}")
 
 
-def write_config(d: Path, video: Path, tag: str) -> Path:
-    """The soak's config in ``d`` (ports fixed above; CAN channels named after ``tag``)."""
+def write_config(d: Path, video: Path, tag: str, ports: Ports) -> Path:
+    """The soak's config in ``d`` (listeners on ``ports``, metrics on any free port; CAN
+    channels named after ``tag``)."""
     servo = lambda j, i: _channel(j, i, "us", 1500.0, 1000.0, 2000.0)  # noqa: E731
     parts = [f'''[[cameras]]
 name = "cam01"
@@ -71,18 +101,18 @@ dir = "{d / 'recordings'}"
 jpeg_quality = 50
 
 [metrics]
-port = {METRICS_PORT}
+port = 0
 
 [preview]
-port = {PREVIEW_PORT}
+port = {ports.preview}
 
 [[outputs]]
 kind = "vmc"
-udp_port = {VMC_PORT}
+udp_port = {ports.vmc}
 
 [[outputs]]
 kind = "websocket"
-tcp_port = {WS_PORT}
+tcp_port = {ports.ws}
 
 [[outputs]]
 kind = "amass"
@@ -128,6 +158,7 @@ dbc = "{EXAMPLES / 'pan_tilt_head.dbc'}"
 message = "HeadCmd"
 static_signals = {{ Enable = 1.0 }}
 ''', _channel("l_knee", 0, "deg", 0.0, -90.0, 90.0, 'signal = "Pan"\n')]
+    d.mkdir(parents=True, exist_ok=True)
     p = d / "soak.toml"
     p.write_text("".join(parts))
     return p
@@ -145,11 +176,12 @@ def sample(pid: int) -> tuple[float, int, int] | None:
     return int(f["VmRSS"].split()[0]) / 1024.0, fds, int(f["Threads"])
 
 
-def scrape(port: int) -> dict[str, float]:
-    """A few numbers of the daemon's /metrics: frames, poses, the deepest sink queue, drops."""
+def scrape(url: str) -> dict[str, float]:
+    """A few numbers of the daemon's /metrics (``url``: http://host:port/metrics, as its
+    ``metrics.url`` says): frames, poses, the deepest sink queue, drops."""
     from mocapd.daemon.metrics import scrape as _scrape
 
-    m = _scrape(f"http://127.0.0.1:{port}/metrics", timeout=3.0)
+    m = _scrape(url, timeout=3.0)
     out = {"frames": sum(v for _, v in m.get("mocapd_camera_frames_total", [])),
            "poses": sum(v for _, v in m.get("mocapd_poses_published_total", [])),
            "drops": sum(v for _, v in m.get("mocapd_drops_total", []))}
@@ -177,7 +209,8 @@ def control(path: Path, cmd: str) -> dict:
 class Clients:
     """Every client of the soak on one asyncio loop in a thread (counts in ``n``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, ports: Ports, vmc: socket.socket) -> None:
+        self.ports, self._vmc_sock = ports, vmc
         self.n = {"ws_poses": 0, "ws_connects": 0, "ws_aborts": 0, "stalled": 0, "preview_msgs": 0,
                   "page_gets": 0, "vmc_packets": 0, "errors": 0}
         self.stop = threading.Event()
@@ -201,7 +234,7 @@ class Clients:
     async def _reader(self) -> None:
         from websockets.asyncio.client import connect
 
-        async with connect(f"ws://127.0.0.1:{WS_PORT}/", open_timeout=5) as ws:
+        async with connect(f"ws://127.0.0.1:{self.ports.ws}/", open_timeout=5) as ws:
             while not self.stop.is_set():
                 try:
                     m = await asyncio.wait_for(ws.recv(), 1.0)
@@ -225,7 +258,7 @@ class Clients:
     async def _churn(self) -> None:
         from websockets.asyncio.client import connect
 
-        ws = await connect(f"ws://127.0.0.1:{WS_PORT}/", open_timeout=5)
+        ws = await connect(f"ws://127.0.0.1:{self.ports.ws}/", open_timeout=5)
         self.n["ws_connects"] += 1
         for _ in range(3):
             await asyncio.wait_for(ws.recv(), 2.0)
@@ -238,7 +271,7 @@ class Clients:
     async def _preview(self) -> None:
         from websockets.asyncio.client import connect
 
-        async with connect(f"ws://127.0.0.1:{PREVIEW_PORT}/ws", open_timeout=5, max_size=None) as ws:
+        async with connect(f"ws://127.0.0.1:{self.ports.preview}/ws", open_timeout=5, max_size=None) as ws:
             while not self.stop.is_set():
                 try:
                     await asyncio.wait_for(ws.recv(), 1.0)
@@ -248,34 +281,30 @@ class Clients:
 
     async def _page(self) -> None:
         def get():
-            with urllib.request.urlopen(f"http://127.0.0.1:{PREVIEW_PORT}/", timeout=3) as r:
+            with urllib.request.urlopen(f"http://127.0.0.1:{self.ports.preview}/", timeout=3) as r:
                 r.read()
 
         await asyncio.to_thread(get)
         self.n["page_gets"] += 1
 
     async def _vmc(self) -> None:
-        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        s.bind(("127.0.0.1", VMC_PORT))
+        s = self._vmc_sock  # (bound since the config was written: the daemon's target)
         s.setblocking(False)
         loop = asyncio.get_running_loop()
-        try:
-            while not self.stop.is_set():
-                try:
-                    await asyncio.wait_for(loop.sock_recv(s, 65536), 1.0)
-                    self.n["vmc_packets"] += 1
-                except TimeoutError:
-                    pass
-        finally:
-            s.close()
+        while not self.stop.is_set():
+            try:
+                await asyncio.wait_for(loop.sock_recv(s, 65536), 1.0)
+                self.n["vmc_packets"] += 1
+            except TimeoutError:
+                pass
 
     async def _main(self) -> None:
         await asyncio.gather(
             self._forever(self._reader, 1.0),
-            self._forever(lambda: self._stalled(f"ws://127.0.0.1:{WS_PORT}/", "stalled"), 1.0),
+            self._forever(lambda: self._stalled(f"ws://127.0.0.1:{self.ports.ws}/", "stalled"), 1.0),
             self._forever(self._churn, 2.0),
             self._forever(self._preview, 1.0),
-            self._forever(lambda: self._stalled(f"ws://127.0.0.1:{PREVIEW_PORT}/ws", "stalled"), 1.0),
+            self._forever(lambda: self._stalled(f"ws://127.0.0.1:{self.ports.preview}/ws", "stalled"), 1.0),
             self._forever(self._page, 10.0),
             self._forever(self._vmc, 0.5),
         )
@@ -303,14 +332,17 @@ def run(a) -> int:
     work = Path(tempfile.mkdtemp(prefix="mocapd-soak-"))
     rundir = work / "run"
     rundir.mkdir(mode=0o700)
-    cfg = write_config(work, pose2sim_videos()[0], f"soak{os.getpid()}")
+    ports, vmc = free_ports()
+    cfg = write_config(work, pose2sim_videos()[0], f"soak{os.getpid()}", ports)
+    url_file = rundir / METRICS_URL_NAME  # ([metrics] port = 0: the daemon notes where it listens)
     log_path = work / "daemon.log"
     env = {**os.environ, "MOCAPD_RUNTIME_DIR": str(rundir)}
     logf = open(log_path, "wb")
     proc = subprocess.Popen([*mocapd_command(), "run", "--config", str(cfg)], stdout=logf, stderr=subprocess.STDOUT,
                             env=env)
     sock = rundir / "control.sock"
-    clients = Clients()
+    clients = Clients(ports, vmc)
+    url = ""
     rows: list[tuple[float, float, int, int]] = []
     last_m: dict[str, float] = {}
     max_queue = 0.0
@@ -322,7 +354,8 @@ def run(a) -> int:
             if proc.poll() is not None:
                 raise RuntimeError(f"the daemon ended at start-up (exit {proc.returncode}); see {log_path}")
             try:
-                if scrape(METRICS_PORT)["poses"] > 0:
+                url = url or url_file.read_text().strip()
+                if scrape(url)["poses"] > 0:
                     break
             except Exception:  # noqa: BLE001 - not up yet
                 pass
@@ -343,7 +376,7 @@ def run(a) -> int:
             if now >= nxt["metrics"]:
                 nxt["metrics"] += 5.0
                 try:
-                    last_m = scrape(METRICS_PORT)
+                    last_m = scrape(url)
                     max_queue = max(max_queue, last_m["max_queue"])
                 except Exception:  # noqa: BLE001 - mid-reload
                     pass
@@ -365,11 +398,12 @@ def run(a) -> int:
                 hups += 1
             time.sleep(0.05)
         try:
-            last_m = scrape(METRICS_PORT)
+            last_m = scrape(url)
         except Exception:  # noqa: BLE001
             pass
     finally:
         clients.join(5.0)
+        vmc.close()
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
             try:
