@@ -254,8 +254,16 @@ class EventSink(Sink):
             try:
                 self._handle(pose)
                 self.processed += 1
+            except MocapError as e:  # as in the loop above: that pose's fault (a full disk: it waits in
+                self._error(e)       # the writer's memory), not the end of the others'
             except Exception as e:  # noqa: BLE001 - reported, shutdown goes on
                 self._error(e)
+                left = len(self._queue)
+                with self._cv:
+                    self._queue.clear()
+                if left and self.keeps_every_pose:
+                    log.error("sink %s: %d queued pose(s) not written at stop (%s)", self.name, left, e)
+                    self.drops += left
                 break
         self._safe_close()
 

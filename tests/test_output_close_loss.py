@@ -95,3 +95,24 @@ def test_a_bvh_take_the_disk_refused_from_its_start_says_how_many_frames_were_lo
             w.close()
         assert f": {n} frames could not be written" in str(e.value), str(e.value)
         assert w.lost == 0
+
+
+def test_poses_still_queued_at_stop_are_all_kept_when_the_disk_refuses_one(tmp_path, monkeypatch):
+    """At stop the sink hands its queue to the file; the first write the disk refused ended
+    that (a "break"), and every pose queued after it was dropped without a count: the close
+    then named fewer frames than were lost."""
+    from outputs_common import make_pose
+
+    from mocapd.daemon.config import OutputConfig
+
+    _full_disk(monkeypatch)
+    monkeypatch.setattr(bvh, "RETRY_S", 0.0)  # each write tried again at once (refused each time)
+    (s,) = build_sinks([OutputConfig(kind="bvh", path="take.bvh", fps=60.0)], config_dir=tmp_path)
+    s._open()
+    s.connected = True
+    for k in range(40):  # queued, not handled yet: the stop's drain hands them on
+        s.submit(make_pose(t_ns=round(k * 1e9 / 60)))
+    s._stop.set()
+    s._run()  # (in this thread: the stop's drain and the close)
+    assert not s._queue
+    assert "40 frames could not be written" in (s.close_loss or ""), s.close_loss
