@@ -353,7 +353,9 @@ def status_lines(queue_dir: str | Path) -> list[str]:
         lines.append(f"refine: last {r.get('job')}: PSNR {_num(r.get('psnr_box_db'), '.1f')} dB, "
                      f"pose change {_num(r.get('mean_joint_mm'), '.1f')} mm{photo}")
     if st.get("state") == "waiting" and alive is not False and st.get("waiting"):
-        lines.append(f"refine: {st['waiting']}; trying again every {QUEUE_RETRY_S:.0f} s")
+        why = str(st["waiting"])  # ("refine job …: …" or "refine queue …: …")
+        lines.append(f"{why if why.startswith('refine') else 'refine: ' + why}; trying again every "
+                     f"{QUEUE_RETRY_S:.0f} s")
     f = st.get("last_failure")
     if isinstance(f, dict):
         lines.append(f"refine: last failure {f.get('job')}: {f.get('error')}")

@@ -210,6 +210,7 @@ def test_a_job_waiting_for_disk_space_is_listed_as_waiting_not_stopped(tmp_path,
     w.run()
     out = seen[0]  # during the first wait: the disk was full
     assert "refine: worker waiting for room" in out and "No space left" in out, out
+    assert f"refine job {job.id}: [Errno 28] No space left" in out and "refine: refine" not in out, out
     line = next(x for x in out.splitlines() if job.id in x and x.startswith("  "))  # the job list
     assert line.split()[0] == "waiting", out
     assert "resumes when a worker starts" not in out and "waiting for room and will resume it" in out, out
