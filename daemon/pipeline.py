@@ -857,16 +857,25 @@ class Pipeline:
     def __init__(self, cfg: Config, components: Components | None = None, *, lossless: bool = False,
                  data_time: bool | None = None,
                  on_result: Callable[[FrameResult], None] | None = None,
-                 recording_path: str | Path | None = None, calibration: dict | None = None):
+                 recording_path: str | Path | None = None, calibration: dict | None = None,
+                 keypoints_only: bool = False):
         self.cfg = cfg
         self.comp = components or default_components()
         self.lossless = lossless
+        # each set's 2D keypoints and nothing after them (replay --sync's first pass, whose
+        # estimator reads the views' keypoints only): no fitter is made, no sink or recorder
+        # started, the fusion neither triangulates nor lifts, so no set is fitted; the results
+        # carry the views' keypoints as a full run's do, with no kp3d and no pose
+        self.keypoints_only = keypoints_only
+        if keypoints_only and recording_path is not None:
+            raise ValueError("a keypoints-only pipeline records nothing (recording_path given)")
         # files stamped with their own time (meta pts_ns) so results never depend on the wall clock
         self.data_time = lossless if data_time is None else data_time
         self.on_result = on_result
         self.recording_path = Path(recording_path) if recording_path else None
         # person masks are computed (and recorded) only for a recording that asks for them
-        self.recording_masks = bool(cfg.recording.masks and (cfg.recording.enabled or self.recording_path))
+        self.recording_masks = bool(cfg.recording.masks and (cfg.recording.enabled or self.recording_path)
+                                    and not keypoints_only)
         self.metrics = PipelineMetrics(self.stats)
         self._dispatch = _Dispatcher()
         self._stop_intake = threading.Event()
@@ -1128,8 +1137,9 @@ class Pipeline:
         c = self.cfg
         # replay (data time) must be deterministic: its fitter compiles before the first frame
         fcfg = c.fitting.model_copy(update={"compile": "wait"}) if self.data_time else c.fitting
-        self.fitter = self.comp.make_fitter(fcfg)
-        self._body = getattr(self.fitter, "body", None)
+        if not self.keypoints_only:
+            self.fitter = self.comp.make_fitter(fcfg)
+            self._body = getattr(self.fitter, "body", None)
         self._grouper = None
         if len(self.workers) > 1 and self.comp.make_grouper is not None:
             args = (list(self.workers), c.sync_tolerance_ms(), c.rig.max_set_wait_ms)
@@ -1145,14 +1155,15 @@ class Pipeline:
                 # quarters when the views are brought to their set's time, else half)
                 self._grouper.adaptive = True
                 self._grouper.window_fraction = c.grouping_window_fraction()
-        self._sinks = list(self.comp.build_sinks([o for o in c.outputs if o.enabled], c.outputs_dir()))
-        for s in self._sinks:  # replay --fast: the file sinks keep every pose (submit waits)
-            s.lossless = self.lossless
-            if hasattr(s, "body_gender"):  # an AMASS take is of the body model that is fitted
-                s.body_gender = getattr(self._body, "gender", None)
-        self._fanout = self.comp.make_fanout(self._sinks)
-        self._fanout.start()
-        if c.recording.enabled or self.recording_path is not None:
+        if not self.keypoints_only:
+            self._sinks = list(self.comp.build_sinks([o for o in c.outputs if o.enabled], c.outputs_dir()))
+            for s in self._sinks:  # replay --fast: the file sinks keep every pose (submit waits)
+                s.lossless = self.lossless
+                if hasattr(s, "body_gender"):  # an AMASS take is of the body model that is fitted
+                    s.body_gender = getattr(self._body, "gender", None)
+            self._fanout = self.comp.make_fanout(self._sinks)
+            self._fanout.start()
+        if (c.recording.enabled or self.recording_path is not None) and not self.keypoints_only:
             try:
                 self._start_recorder()
             except (OSError, RecordingError) as e:
@@ -1164,7 +1175,8 @@ class Pipeline:
                 log.error("recording: cannot start (%s): capture and outputs run on without it; it is "
                           "tried again at the next reload or restart", e)
         self._dispatch.start()
-        self._warm_up()
+        if not self.keypoints_only:
+            self._warm_up()
         for w in self.workers.values():
             w.prepare()
         for w in self.workers.values():
@@ -1175,6 +1187,7 @@ class Pipeline:
             t.start()
             self._threads.append(t)
         log.info("pipeline started: %d camera(s) %s, %s, %d sink(s)%s", len(self.workers), list(self.workers),
+                 "2D keypoints only (no fusion, no fit)" if self.keypoints_only else
                  "multi-view (triangulation)" if self.multiview else
                  "single view (lifting, in the calibration's world frame)" if self._world_views else
                  "single view (lifting, in the camera's frame)", len(self._sinks),
@@ -1830,6 +1843,12 @@ class Pipeline:
                 self._aligner.reset()
         ts = min(v.frame.timestamp_ns for v in present.values())
         kps = {k: v.kp for k, v in present.items()}
+        if self.keypoints_only:  # (nothing fused: the fit stage hands on the views' keypoints)
+            try:
+                self._fit_box.put(_FitIn(ts, None, {n: kps.get(n) for n in self.workers}, trace, seq, {}, person))
+            except Closed:
+                pass
+            return
         # each view with the calibration of its own frame's size (the camera worker may already
         # be at another size); a view whose frame is uncalibrated is left out: not triangulated
         calib = {k: cm for k, v in present.items() if (cm := self._calibration_at(k, v.frame.size_wh)) is not None}

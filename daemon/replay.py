@@ -434,9 +434,10 @@ class _EstopOnSigusr1:
 def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = None,
                out_recording: str | Path | None = None, max_frames: int | None = None,
                components: Components | None = None, preview=None, on_result=None,
-               stop: threading.Event | None = None) -> ReplayRun:
+               stop: threading.Event | None = None, keypoints_only: bool = False) -> ReplayRun:
     """Run ``cfg``'s (file) cameras through the pipeline to their end (or ``max_frames``
-    frame sets); collect every result.
+    frame sets); collect every result (``keypoints_only``: each set's 2D keypoints, nothing
+    fused, fitted, published or recorded: ``Pipeline(keypoints_only=True)``).
 
     Raises MocapError when an input cannot be opened or decoded (before anything else
     starts, or as soon as the pipeline finds it); a file that stops decoding part way
@@ -472,7 +473,8 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
             enough.set()
 
     pipe = Pipeline(cfg, _replay_components(comp, budget, max_frames, sources), lossless=fast, data_time=True,
-                    on_result=collect, recording_path=out_recording, calibration=calibration)
+                    on_result=collect, recording_path=out_recording, calibration=calibration,
+                    keypoints_only=keypoints_only)
     if preview is not None:
         preview.watch(pipe)
         if getattr(preview, "on_estop", False) is None:  # the page's button stops this replay's sinks
@@ -571,8 +573,10 @@ def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAME
               components: Components | None = None) -> tuple[Config, SyncPass]:
     """``replay --sync``: the videos' time offsets found from the person (as ``mocapd
     calibrate sync`` does on their 2D keypoints), by a first pass over ``frames`` frame sets
-    without outputs; returns ``cfg`` with each camera's ``time_offset_ms`` set to what it
-    found (added to what the config lent it, the pass's own timeline), and what was found. A
+    that runs the pipeline up to those keypoints only (each view's, after the person check:
+    no fusion, fit, filter, output or recording, which the estimator never reads); returns
+    ``cfg`` with each camera's ``time_offset_ms`` set to what it found (added to what the
+    config lent it, the pass's own timeline), and what was found. A
     camera whose offset is not determined keeps its offset (the summary says so). Raises
     ConfigError when the inputs cannot be synchronised this way: not videos, one camera, no
     calibration, an unknown ``ref``, fewer ``frames`` than an offset needs (``sync.MIN_FRAMES``)."""
@@ -595,7 +599,8 @@ def sync_pass(cfg: Config, calibration: dict | None, *, frames: int = SYNC_FRAME
     probe = cfg.model_copy(update={"outputs": [], "cameras": [c.model_copy(update={"realtime": False})
                                                                for c in cfg.cameras]})
     log.info("--sync: finding the videos' time offsets from up to the first %d frame sets", frames)
-    run = run_replay(probe, fast=True, calibration=calibration, max_frames=frames, components=components)
+    run = run_replay(probe, fast=True, calibration=calibration, max_frames=frames, components=components,
+                     keypoints_only=True)
     tracks = tracks_from_results(run.results, names)
     cams = run.calibration or calibration
     lent = {c.name: float(c.time_offset_ms) for c in cfg.cameras}

@@ -478,6 +478,42 @@ def test_replay_sync_says_in_the_log_when_a_view_never_saw_the_person(tmp_path, 
     assert "no time offset for b: the first 20 frame sets saw no person in b's view" in caplog.text
 
 
+def test_replay_sync_pass_runs_perception_only_and_finds_what_a_full_pass_would(tmp_path):
+    """The estimator needs each view's 2D keypoints of each set (after the person check), not
+    the fused 3D or the poses: the --sync pass makes no fitter, fits nothing, triangulates and
+    lifts nothing, builds no sink and no recorder (even with the config's recording on), and
+    finds bit for bit the offset that the tracks of a full replay of the same sets give."""
+    from daemon_fakes import FakeFitter
+
+    from mocapd.daemon.replay import run_replay, sync_pass, tracks_from_results
+
+    cfg, comp, calib = _sync_setup(tmp_path, {"a": 0.0, "b": 0.050})
+    cfg = cfg.model_copy(update={"recording": cfg.recording.model_copy(update={"enabled": True,
+                                                                               "dir": str(tmp_path / "rec")})})
+    fitter, made, calls = FakeFitter(), [], {"triangulate": 0, "lift": 0, "sinks": 0, "recorder": 0}
+    triangulate, lift = comp.triangulate, comp.lift
+
+    def counting(key, fn):
+        def call(*a, **k):
+            calls[key] += 1
+            return fn(*a, **k)
+        return call
+
+    comp.make_fitter = lambda c: made.append(c) or fitter
+    comp.triangulate, comp.lift = counting("triangulate", triangulate), counting("lift", lift)
+    comp.build_sinks = counting("sinks", lambda outputs, d: [])
+    comp.make_recorder = counting("recorder", lambda *a, **k: pytest.fail("the sync pass started a recorder"))
+    synced, found = sync_pass(cfg, calib, frames=150, components=comp)
+    assert found.results["b"].reliable and found.frames == 150
+    assert (made, fitter.fits, calls) == ([], [], {"triangulate": 0, "lift": 0, "sinks": 0, "recorder": 0})
+    # a full replay of the same 150 sets (fused and fitted) gives the same tracks and offset
+    probe = cfg.model_copy(update={"recording": cfg.recording.model_copy(update={"enabled": False})})
+    full = run_replay(probe, fast=True, calibration=calib, max_frames=150, components=comp)
+    assert fitter.fits and calls["triangulate"] > 0 and full.frames == 150
+    tracks = tracks_from_results(full.results, ["a", "b"])
+    assert estimate_offset(calib["a"], tracks["a"], calib["b"], tracks["b"]) == found.results["b"]
+
+
 def test_replay_sync_refuses_what_it_cannot_synchronise(tmp_path):
     from mocapd.daemon.errors import ConfigError
     from mocapd.daemon.replay import replay_config, sync_pass
