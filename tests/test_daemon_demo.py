@@ -14,7 +14,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 from camera_fakes import write_video  # noqa: E402
-from daemon_fakes import BASE_UV, FakeDetector, FakeRig, FakeSink, make_components  # noqa: E402
+from daemon_fakes import BASE_UV, FakeDetector, FakeFitter, FakeRig, FakeSink, make_components  # noqa: E402
 
 from mocapd.daemon import demo  # noqa: E402
 
@@ -232,11 +232,15 @@ def test_demo_with_several_views_says_over_how_many_sets_it_timed_them(tmp_path,
             for n in cams]
     real_replay, runs = replay.run_replay, []
 
+    fits = []
+
     def faked_replay(cfg, **kw):
-        comp = make_components(FakeRig(), [FakeSink(queue_len=100)])
+        fitter = FakeFitter()
+        comp = make_components(FakeRig(), [FakeSink(queue_len=100)], fitter)
         comp.open_camera = open_camera
         kw.pop("out_recording", None), kw.pop("components", None)  # (the fakes, no recorder)
         runs.append(real_replay(cfg, components=comp, **kw))
+        fits.append(len(fitter.fits))
         return runs[-1]
 
     monkeypatch.setattr(replay, "run_replay", faked_replay)
@@ -251,6 +255,9 @@ def test_demo_with_several_views_says_over_how_many_sets_it_timed_them(tmp_path,
     assert f"timed over the first {timed} frame sets" in out and "600 frame sets" not in out, out
     sync_run, played = runs
     assert sync_run.frames == timed and played.frames == (max_frames or 12)
+    # the sync pass stops at the views' 2D keypoints (nothing fused or fitted), the replay fits
+    assert all(r.kp3d is None and r.pose is None and r.keypoints["cam01"] is not None for r in sync_run.results)
+    assert fits == [0, played.frames]
 
 
 def _dilated(mask):
