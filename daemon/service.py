@@ -478,11 +478,13 @@ class Service:
         reg = CollectorRegistry(auto_describe=False)
         reg.register(_RegistryProxy(self))
         try:
-            self.metrics_server = MetricsServer(reg, cfg.metrics.host, cfg.metrics.port)
+            server = MetricsServer(reg, cfg.metrics.host, cfg.metrics.port)
         except OSError as e:
             self._endpoint_failed("metrics", cfg.metrics.host, cfg.metrics.port, e, cfg.source)
             return
-        self._endpoint_up("metrics", self.metrics_server.url)
+        # (its bookkeeping first: whoever sees the server set sees it no longer down)
+        self._endpoint_up("metrics", server.url)
+        self.metrics_server = server
 
     def _metrics_url_file(self) -> Path | None:
         """Where this daemon says its metrics address: beside its control socket (its runtime
@@ -614,8 +616,8 @@ class Service:
         if self.pipeline is not None:  # a late start (the port freed): feed it from the running one
             preview.watch(self.pipeline)
         preview.set_estop(self.estop_latched)
-        self.preview = preview
         self._endpoint_up("preview", preview.url)
+        self.preview = preview
 
     def _stop_preview(self, timeout: float) -> bool:
         try:
