@@ -208,25 +208,37 @@ def test_next_with_nobody_followed_says_there_is_nothing_to_switch_from():
     assert "nobody is followed" in st["person"]["last"]["message"] and world.asks == []
 
 
-def test_a_next_in_progress_ends_when_the_sets_clock_goes_back():
-    """A camera clock that restarts (a reconnect) puts the sets before the request's time: the
-    "next" ends there (kept), it does not wait for its old clock's deadline."""
+def _person_check_rig(people=(A,)):
+    """A calibrated 4-view rig seeing ``people``, its detectors prepared, and ``check(ts, seq,
+    loop_pass=None)``: one set of every view through the loop note (with a ``loop_pass``, as
+    a looped file's frames carry it) and the person check."""
     from mocapd.daemon.pipeline import _View
     from mocapd.drivers.frame import Frame
 
-    world = World([A], dict.fromkeys(NAMES, 0))
+    world = World(list(people), dict.fromkeys(NAMES, 0))
     comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
     comp.make_detector, comp.association = world.make_detector, association
     pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
     for w in pipe.workers.values():
         w.prepare()
 
-    def check(ts, seq):  # one frame set through the person check, as the coordinator does
+    def check(ts, seq, loop_pass=None):
         views = {}
         for n in NAMES:
-            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq)
+            meta = {} if loop_pass is None else {"loop_pass": loop_pass}
+            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq, meta=meta)
             views[n] = _View(f, pipe.workers[n].detector.process(f), None)
+        if loop_pass is not None:
+            pipe._note_loop(views)
         return pipe._check_person(views)
+
+    return world, pipe, check
+
+
+def test_a_next_in_progress_ends_when_the_sets_clock_goes_back():
+    """A camera clock that restarts (a reconnect) puts the sets before the request's time: the
+    "next" ends there (kept), it does not wait for its old clock's deadline."""
+    world, pipe, check = _person_check_rig()  # one frame set through the person check, as the coordinator does
 
     check(10_000_000_000, 0)
     pipe.request_person("next")
@@ -244,22 +256,7 @@ def test_next_after_a_gap_longer_than_lost_after_s_avoids_the_person_last_follow
     """A slow rig's sets can come further apart than filter.lost_after_s: the person was no
     longer "followed" at the set that took the request, and "next" said "nobody is followed"
     while `mocapd person` had just named them. It now avoids the person last followed."""
-    from mocapd.daemon.pipeline import _View
-    from mocapd.drivers.frame import Frame
-
-    world = World([A, B], dict.fromkeys(NAMES, 0))
-    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
-    comp.make_detector, comp.association = world.make_detector, association
-    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
-    for w in pipe.workers.values():
-        w.prepare()
-
-    def check(ts, seq):
-        views = {}
-        for n in NAMES:
-            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq)
-            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
-        return pipe._check_person(views)
+    world, pipe, check = _person_check_rig((A, B))
 
     t0 = 10_000_000_000
     check(t0, 0)
@@ -531,33 +528,6 @@ def test_a_reload_to_a_config_without_a_person_check_answers_the_request_naming_
     last = one.stats()["person"]["last"]
     assert last["id"] == rid and last["result"] == "nobody"
     assert "reloaded before it was decided" in last["message"] and "calibrated rig" in last["message"]
-
-
-def _person_check_rig():
-    """A calibrated 4-view rig seeing person A, its detectors prepared, and ``check(ts, seq,
-    loop_pass=None)``: one set of every view through the loop note (with a ``loop_pass``, as
-    a looped file's frames carry it) and the person check."""
-    from mocapd.daemon.pipeline import _View
-    from mocapd.drivers.frame import Frame
-
-    world = World([A], dict.fromkeys(NAMES, 0))
-    comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), world.cams)
-    comp.make_detector, comp.association = world.make_detector, association
-    pipe = world.pipe = Pipeline(config(4, calibrated=True), comp)
-    for w in pipe.workers.values():
-        w.prepare()
-
-    def check(ts, seq, loop_pass=None):
-        views = {}
-        for n in NAMES:
-            meta = {} if loop_pass is None else {"loop_pass": loop_pass}
-            f = Frame(n, np.zeros((SIZE[1], SIZE[0], 3), np.uint8), ts, seq, meta=meta)
-            views[n] = _View(f, pipe.workers[n].detector.process(f), None)
-        if loop_pass is not None:
-            pipe._note_loop(views)
-        return pipe._check_person(views)
-
-    return world, pipe, check
 
 
 def test_a_next_in_progress_when_a_looped_file_starts_again_does_not_take_the_same_person_for_another():
