@@ -45,19 +45,32 @@ def wait_for(cond, timeout=2.0):
     return cond()
 
 
-class FakeAk(threading.Thread):
+class _FakeNodes(threading.Thread):
+    """CAN devices on a python-can virtual bus, answering on their own thread (``run``) until
+    ``close``."""
+
+    def __init__(self, channel):
+        super().__init__(daemon=True)
+        self.bus = can.Bus(channel, interface="virtual")
+        self.lock = threading.Lock()
+        self._halt = threading.Event()
+
+    def close(self):
+        self._halt.set()
+        self.join(1)
+        self.bus.shutdown()
+
+
+class FakeAk(_FakeNodes):
     """AK motors in MIT mode: every frame to a motor's id is answered with its state (id,
     position, velocity, torque; master id 0). In motor mode a command moves it to the
     commanded position; out of it the shaft is free (``sag`` moves it)."""
 
     def __init__(self, channel, ids):
-        super().__init__(daemon=True)
-        self.bus = can.Bus(channel, interface="virtual")
+        super().__init__(channel)
         self.pos = dict.fromkeys(ids, 0.0)
         self.motor_mode = dict.fromkeys(ids, False)
         self.handled = 0
-        self.lock = threading.Lock()
-        self._halt = threading.Event()
         self.start()
 
     def run(self):
@@ -84,11 +97,6 @@ class FakeAk(threading.Thread):
             for i, p in positions.items():
                 assert not self.motor_mode[i], "only a free shaft moves by hand"
                 self.pos[i] = p
-
-    def close(self):
-        self._halt.set()
-        self.join(1)
-        self.bus.shutdown()
 
 
 def sink_on(kind, chan, n=2, **kw):
@@ -137,22 +145,19 @@ def test_a_cubemars_resumes_after_an_e_stop_from_where_it_sagged_not_from_stale_
         ak.close()
 
 
-class FakeOdrive(threading.Thread):
+class FakeOdrive(_FakeNodes):
     """ODrive nodes: Set_Axis_State (``lose_idle``: that many IDLE requests are lost on their
     way, as a frame flushed from the TX queue at a bus-off is), Set_Input_Pos moves the axis in
     closed loop, a Get_Encoder_Estimates remote frame is answered at once; ``pump`` sends the
     heartbeat and, as 0.5.x does by default (encoder_rate_ms 10), the encoder estimates."""
 
     def __init__(self, channel, nodes):
-        super().__init__(daemon=True)
-        self.bus = can.Bus(channel, interface="virtual")
+        super().__init__(channel)
         self.state = dict.fromkeys(nodes, odrive.AXIS_STATE_IDLE)
         self.pos = dict.fromkeys(nodes, 0.0)
         self.lose_idle = 0
         self.then: list[can.Message] = []
         self.idle_asked = 0
-        self.lock = threading.Lock()
-        self._halt = threading.Event()
         self.start()
 
     def run(self):
@@ -186,11 +191,6 @@ class FakeOdrive(threading.Thread):
             frames += [odrive.encoder_estimates(n, self.pos[n]) for n in self.state] if estimates else []
         for fid, data in frames:
             self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
-
-    def close(self):
-        self._halt.set()
-        self.join(1)
-        self.bus.shutdown()
 
 
 def test_an_odrive_without_heartbeat_reading_resumes_from_its_estimate_now_not_a_stale_one(request):
