@@ -737,6 +737,12 @@ def build_sinks(outputs, config_dir: str | Path | None = None) -> list[Sink]:
         s.name = numbered_name(s.name, names)  # (a given name twice is refused at config)
         names.add(s.name)
         sinks.append(s)
+    hw = [(s.name, s.cfg, s.budget) for s in sinks if isinstance(s, HardwareSink)]
+    if len(hw) > 1:
+        from mocapd.drivers.outputs.hardware import shared_bus_notes
+
+        for note in shared_bus_notes(hw):
+            log.warning("%s", note)
     return sinks
 
 

@@ -20,7 +20,7 @@ import pytest
 from mocapd.daemon.config import OutputConfig
 from mocapd.daemon.sinks import HardwareSink
 from mocapd.drivers.outputs import cubemars, odrive
-from mocapd.drivers.outputs.hardware import make_driver
+from mocapd.drivers.outputs.hardware import can_frame_bits, make_driver
 from mocapd.drivers.outputs.retarget import Retargeter
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -649,3 +649,73 @@ def test_a_stop_s_idle_that_does_not_reach_a_node_is_sent_again_before_the_link_
         beat.set()
         s.driver.close()
         fake.close()
+
+
+def test_a_cubemars_budget_counts_the_replies_its_motors_put_on_the_bus(request):
+    """The bus carries each command and the motor's answer to it: a budget of the commands
+    alone said a rig fitted that filled twice what it said. Counted on the wire: every frame
+    one tick puts on the virtual bus, and every frame that comes back."""
+    chan = f"cmb-{request.node.name}"
+    ak = FakeAk(chan, [1, 2, 3])
+    tap = can.Bus(chan, interface="virtual")
+    s = sink_on("cubemars", chan, n=3)
+    try:
+        t = 0.0
+        for _ in range(3):  # connect: enter motor mode, first commands
+            s.submit(BENT)
+            s._tick(t)
+            t += 0.01
+        assert wait_for(lambda: ak.handled >= 6)
+        while tap.recv(0.05) is not None:
+            pass
+        s.submit(BENT)
+        s._tick(t)
+        assert wait_for(lambda: ak.handled >= 9)
+        sent, back = [], []
+        while (m := tap.recv(0.1)) is not None:
+            (back if m.arbitration_id == 0 else sent).append(m)
+        assert len(sent) == len(back) == 3
+        b = s.driver.budget(250.0)
+        assert b.units_per_frame == sum(can_frame_bits(m.dlc) for m in sent)
+        assert b.reply_bps == pytest.approx(250.0 * sum(can_frame_bits(m.dlc) for m in back))
+        assert b.utilisation == pytest.approx(250.0 * (b.units_per_frame + b.reply_bps / 250.0) / 1_000_000)
+        assert "from the devices" in b.line()
+    finally:
+        s.driver.link.close()
+        tap.shutdown()
+        ak.close()
+
+
+def test_an_odrive_budget_counts_its_nodes_heartbeats():
+    b = sink_on("odrive", "odb", n=4).driver.budget(100.0)
+    assert b.reply_bps == pytest.approx(4 * can_frame_bits(8) * 10)  # 100 ms each, 8 bytes at most
+    assert b.utilisation == pytest.approx((100.0 * b.units_per_frame + b.reply_bps) / 1_000_000)
+
+
+def _cubemars_cfg(name, chan, n, rate_hz):
+    return OutputConfig(kind="cubemars", name=name, port=chan, interface="virtual", rate_hz=rate_hz,
+                        channels=[c.model_copy(update={"index": i + 1}) for i, c in enumerate(channels("cubemars", n))])
+
+
+def test_outputs_that_each_fit_a_can_bus_but_not_together_are_noted_and_warned(caplog):
+    """Two CubeMars outputs on can0, each 81 % of it at 250 Hz: alone each fits, together they
+    need 162 % of one wire. check-config notes it; building the sinks warns (as an output that
+    does not fit its own link warns at open). On two buses nothing is said."""
+    from mocapd.daemon.sinks import build_sinks
+    from mocapd.drivers.outputs.hardware import budget_notes
+
+    arms = _cubemars_cfg("arms", "cbus0", 12, 250.0)
+    legs = _cubemars_cfg("legs", "cbus0", 12, 250.0)
+    assert make_driver(arms).budget().fits
+    notes = budget_notes([arms, legs])
+    assert len(notes) == 1 and "outputs on CAN bus cbus0 (virtual) do not fit it together" in notes[0]
+    assert "arms 810" in notes[0] and "legs 810" in notes[0] and "162%" in notes[0]
+    other = _cubemars_cfg("legs", "cbus1", 12, 250.0)
+    assert budget_notes([arms, other]) == []
+    with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+        build_sinks([arms, legs])
+    assert "do not fit it together" in caplog.text
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+        build_sinks([arms, other])
+    assert "do not fit" not in caplog.text

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mocapd.daemon.config import CAN_KINDS
 from mocapd.daemon.errors import (
     ConfigError,
     DeviceError,
@@ -505,16 +506,22 @@ class Budget:
     rate_hz: float
     link_bps: int
     units_per_frame: int  # bytes (serial) or bits (CAN) per command frame
-    utilisation: float  # fraction of the link used
+    utilisation: float  # fraction of the link used (the commands and what the devices send back)
+    reply_bps: float = 0.0  # of that, what the devices send on the link (CAN replies, heartbeats), bit/s
 
     @property
     def fits(self) -> bool:
         return self.utilisation <= 1.0
 
+    @property
+    def bits_per_s(self) -> float:
+        return self.utilisation * self.link_bps
+
     def line(self) -> str:
-        unit = "bits" if self.kind in ("odrive", "cubemars", "dbc") else "bytes"
-        return (f"{self.kind}: {self.channels} ch at {self.rate_hz:g} Hz = {self.units_per_frame} {unit}/frame "
-                f"-> {100 * self.utilisation:.0f}% of {self.link_bps} bit/s")
+        unit = "bits" if self.kind in CAN_KINDS else "bytes"
+        back = f" + {self.reply_bps:.0f} bit/s from the devices" if self.reply_bps else ""
+        return (f"{self.kind}: {self.channels} ch at {self.rate_hz:g} Hz = {self.units_per_frame} {unit}/frame"
+                f"{back} -> {100 * self.utilisation:.0f}% of {self.link_bps} bit/s")
 
 
 def does_not_fit(name: str, b: Budget) -> str:
@@ -522,10 +529,37 @@ def does_not_fit(name: str, b: Budget) -> str:
     return f"output {name} does not fit its link: {b.line()} (lower rate_hz or channels, or raise baudrate)"
 
 
+def shared_bus_notes(items) -> list[str]:
+    """What two or more CAN outputs on one bus need together, for each bus where that is more
+    than it carries (each output's own budget can fit while their sum does not: a bus is one
+    wire). ``items``: (output name, its config, its :class:`Budget`) of the enabled outputs; a
+    bus is the python-can interface and channel (``port``). Serial outputs never share a port
+    (each opens its own exclusively)."""
+    buses: dict[tuple[str, str], list] = {}
+    for name, cfg, b in items:
+        if cfg.kind in CAN_KINDS:
+            buses.setdefault((cfg.interface or "socketcan", str(cfg.port)), []).append((name, b))
+    notes = []
+    for (iface, port), on in buses.items():
+        if len(on) < 2:
+            continue
+        total = sum(b.bits_per_s for _, b in on)
+        link = min(b.link_bps for _, b in on)
+        if total > link:
+            each = ", ".join(f"{n} {b.bits_per_s / 1000:.0f}" for n, b in on)
+            notes.append(f"outputs on CAN bus {port} ({iface}) do not fit it together: {each} kbit/s = "
+                         f"{100 * total / link:.0f}% of {link} bit/s (lower their rate_hz or channels)")
+        if len({b.link_bps for _, b in on}) > 1:
+            notes.append(f"outputs on CAN bus {port} ({iface}) give it different bitrates: "
+                         + ", ".join(f"{n} {b.link_bps}" for n, b in on) + " (a bus has one)")
+    return notes
+
+
 def budget_notes(outputs) -> list[str]:
     """:func:`does_not_fit` for each enabled hardware output of ``outputs`` (OutputConfig,
-    validated) whose command frames need more than its link carries at its rate_hz."""
-    notes = []
+    validated) whose command frames need more than its link carries at its rate_hz, then
+    :func:`shared_bus_notes`."""
+    notes, items = [], []
     for o in outputs:
         if not o.enabled or o.kind not in DRIVERS:
             continue
@@ -533,17 +567,21 @@ def budget_notes(outputs) -> list[str]:
             b = make_driver(o).budget()
         except Exception:  # noqa: BLE001 - what the driver refuses is the config check's problem
             continue
+        items.append((o.sink_name, o, b))
         if not b.fits:
             notes.append(does_not_fit(o.sink_name, b))
-    return notes
+    return notes + shared_bus_notes(items)
 
 
-def link_budget(kind: str, frame_units: int, channels: int, rate_hz: float, link_bps: int) -> Budget:
-    if kind in ("odrive", "cubemars", "dbc"):
+def link_budget(kind: str, frame_units: int, channels: int, rate_hz: float, link_bps: int,
+                reply_bps: float = 0.0) -> Budget:
+    """``frame_units``: bytes (serial, 8N1) or bits (CAN) of one tick's commands; ``reply_bps``:
+    what the devices send back on the same link regardless (bits per second)."""
+    if kind in CAN_KINDS:
         bits_per_s = frame_units * rate_hz
     else:
         bits_per_s = frame_units * 10 * rate_hz  # 8N1
-    return Budget(kind, channels, rate_hz, link_bps, frame_units, bits_per_s / link_bps)
+    return Budget(kind, channels, rate_hz, link_bps, frame_units, (bits_per_s + reply_bps) / link_bps, reply_bps)
 
 
 # -------------------------------------------------------------------- drivers
@@ -765,8 +803,9 @@ REPLY_LATENCY_S = 0.02
 CAN_REPLY_WAIT_S = 0.05
 # how long a CAN frame may wait for room in the interface's TX queue before it is a fault
 SEND_TIMEOUT_S = 0.05
+# the ODrive firmware's default heartbeat period (can.heartbeat_rate_ms = 100)
+HEARTBEAT_PERIOD_S = 0.1
 # how long closing an ODrive link after a stop's IDLE waits for the nodes' heartbeats to say so
-# (the firmware's default heartbeat period is 100 ms)
 STOP_CONFIRM_S = 0.35
 
 # Dynamixel X series factory Return Delay Time (register 9 = 250, 2 us units): a servo answers
@@ -969,10 +1008,15 @@ class _CanDriver(Driver):
     def encode(self, commands):  # for budget(): total bits of one tick's frames
         raise NotImplementedError
 
+    def reply_bps(self, rate_hz: float) -> float:
+        """Bits per second the devices put on the bus (none for a kind that only listens)."""
+        return 0.0
+
     def budget(self, rate_hz=None):
         hi = np.array([c.max for c in self.channels])
         bits = sum(can_frame_bits(len(d), ext) for _, d, ext in self.frames(hi))
-        return link_budget(self.kind, bits, len(self.channels), rate_hz or self.cfg.rate_hz, self.baudrate)
+        rate = rate_hz or self.cfg.rate_hz
+        return link_budget(self.kind, bits, len(self.channels), rate, self.baudrate, self.reply_bps(rate))
 
 
 class OdriveDriver(_CanDriver):
@@ -997,6 +1041,11 @@ class OdriveDriver(_CanDriver):
         self._idle_resent: dict[int, float] = {}  # node: when IDLE was last sent again to it
         self._held: list = []
         self.nodes = tuple(sorted({int(i) for i in self.index}))  # fixed for the driver's life
+
+    def reply_bps(self, rate_hz):
+        """Each node's heartbeat at the firmware's default 100 ms (8 data bytes at most). Other
+        cyclic messages a node is set to send (encoder estimates, ...) are not known here."""
+        return len(self.nodes) * can_frame_bits(8) / HEARTBEAT_PERIOD_S
 
     def frames(self, commands):
         return [(odrive.arbitration_id(int(i), odrive.SET_INPUT_POS), odrive.set_input_pos(float(v)), False)
@@ -1165,6 +1214,10 @@ class CubemarsDriver(_CanDriver):
     def open(self):
         super().open()
         self._seen, self._since, self._enabled, self._answered = {}, None, False, None
+
+    def reply_bps(self, rate_hz):
+        """Every command frame is answered by its motor: one 8-byte standard frame each."""
+        return len(self.ids) * can_frame_bits(8) * rate_hz
 
     def fault_detect_s(self) -> float:
         return max(self.timeout, 0.0)
