@@ -48,9 +48,62 @@ from mocapd.fitting.rotations import NEAREST_MAX_ANGLE
 from mocapd.fitting.types import N_JOINTS, N_KP, BodyPose, Keypoints3D
 
 __all__ = ["StreamingFitter", "MIN_KEYPOINTS", "OUTLIER_M", "REINIT_RMS_M", "MAX_COORD_M", "usable_keypoints",
-           "views_for"]
+           "views_for", "compiles_running", "wait_for_compiles"]
 
 log = logging.getLogger(__name__)
+
+# The background compiles (StreamingFitter(compile="background")) not finished yet. The
+# interpreter must not finalise while one runs: numba's LLVM goes on in that thread (outside
+# the GIL) while the interpreter tears down and exit() runs LLVM's static destructors, and the
+# process aborted in LLVM ("UNREACHABLE executed at Value.cpp:1278", SIGABRT) on about one
+# clean stop in 15. So a process's exit waits for them (_wait_at_exit), and the `mocapd`
+# command ends at once with os._exit after its shutdown where one still runs
+# (mocapd.daemon.cli.entry).
+_compiles: set[threading.Thread] = set()
+_compiles_lock = threading.Lock()
+_exit_hook = False
+#: how long a process's exit waits for them at most (a compile takes ~30-50 s on 2 cores)
+EXIT_WAIT_S = 600.0
+
+
+def compiles_running() -> list[threading.Thread]:
+    """The background compile threads still running."""
+    with _compiles_lock:
+        return [t for t in _compiles if t.is_alive()]
+
+
+def wait_for_compiles(timeout: float | None = None) -> bool:
+    """Wait for the background compiles to finish (True) or ``timeout`` to pass (False)."""
+    end = None if timeout is None else time.monotonic() + timeout
+    for t in compiles_running():
+        t.join(None if end is None else max(end - time.monotonic(), 0.0))
+    return not compiles_running()
+
+
+def _wait_at_exit() -> None:
+    # an exit function: runs before numba's and llvmlite's own (registered after them: the
+    # exit functions run last-registered first), and before the interpreter finalises
+    running = compiles_running()
+    if running:
+        log.warning("the fitting kernels are still compiling (%s): waiting for the compile to "
+                    "finish before this process exits", ", ".join(t.name for t in running))
+        if not wait_for_compiles(EXIT_WAIT_S):
+            log.error("the fitting kernels' compile did not finish within %.0f s: exiting beside it",
+                      EXIT_WAIT_S)
+
+
+def _start_compile(target) -> threading.Thread:
+    global _exit_hook
+    with _compiles_lock:
+        if not _exit_hook:
+            import atexit
+
+            atexit.register(_wait_at_exit)
+            _exit_hook = True
+        t = threading.Thread(target=target, name="fit-compile", daemon=True)
+        _compiles.add(t)
+    t.start()
+    return t
 
 MIN_KEYPOINTS = 6
 REINIT_RMS_M = 0.06
@@ -278,8 +331,7 @@ class StreamingFitter:
             self._warm()
         else:
             self._set_numpy(True)
-            self._thread = threading.Thread(target=self._warm_bg, name="fit-compile", daemon=True)
-            self._thread.start()
+            self._thread = _start_compile(self._warm_bg)
         self.reset()
 
     # ------------------------------------------------------- compiled kernels
@@ -310,6 +362,9 @@ class StreamingFitter:
         except BaseException as e:  # stay on the numpy path: slower, still correct
             self.compile_error = e
             log.exception("compiling the fitting kernels failed; fitting stays on the numpy path")
+        finally:
+            with _compiles_lock:
+                _compiles.discard(threading.current_thread())
 
     def wait_compiled(self, timeout: float | None = None) -> bool:
         """Block until the compiled kernels are ready (True) or ``timeout`` passes (False)."""

@@ -130,6 +130,7 @@ def test_numpy_path_compiles_nothing(tmp_path):
         assert p.tracking == "tracking" and f.path == "numpy", (p.tracking, f.path)
         print("compiles", seen)
         print("ms", max(ms[1:]))
+        gate.set()  # (the process's exit waits for a compile still running)
     """)
     env = {"NUMBA_CACHE_DIR": str(tmp_path), "PATH": "/usr/bin:/bin"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
