@@ -102,6 +102,49 @@ def main(argv: list[str] | None = None) -> int:
         logging.getLogger().setLevel(level)
 
 
+def entry() -> None:
+    """The ``mocapd`` command's process entry (the console script, ``python -m
+    mocapd.daemon.cli``): :func:`main`, then the process's exit with its status.
+
+    Where the fitting kernels still compile in their background thread (``mocapd run`` stopped
+    within its first ~30-50 s on a cold numba cache), the interpreter must not finalise beside
+    that thread's LLVM (it aborted there, SIGABRT, on about one clean stop in 15): the verb's
+    shutdown is done by then (sinks in their safe state, the recording closed), so the process
+    flushes stdout, stderr and the log handlers, waits for its non-daemon threads as the
+    interpreter would, and ends with ``os._exit``, without waiting for the compile. Otherwise
+    (and always for callers of :func:`main` in their own process, the tests) the exit is
+    Python's own, which waits for a compile still running
+    (:func:`mocapd.fitting.streaming.wait_for_compiles`)."""
+    code = main()
+    streaming = sys.modules.get("mocapd.fitting.streaming")  # (not imported: nothing compiles)
+    if streaming is not None and streaming.compiles_running():
+        _exit_beside_compile(code)
+    sys.exit(code)
+
+
+def _exit_beside_compile(code: int) -> None:
+    import threading
+
+    for t in threading.enumerate():  # (Python's exit waits for these too)
+        if not t.daemon and t is not threading.main_thread():
+            t.join()
+    msg = ("INFO mocapd: the fitting kernels are still compiling in their thread: exiting without "
+           "waiting for them (what is left compiles at the next start; `mocapd warm` fills the cache ahead)")
+    if os.environ.get("JOURNAL_STREAM"):
+        msg = f"<6>{msg}"
+    try:
+        print(msg, file=sys.stderr)
+    except (OSError, ValueError):
+        pass
+    logging.shutdown()  # (flushes every handler)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):
+            pass
+    os._exit(code)
+
+
 def _quiet_stdout() -> None:
     """Point stdout at /dev/null, so that the interpreter's own flush at exit does not
     raise again into a closed pipe (Python's documented recipe for SIGPIPE)."""
@@ -115,4 +158,4 @@ def _quiet_stdout() -> None:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    entry()

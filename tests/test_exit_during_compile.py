@@ -13,6 +13,7 @@ with a fake "compile" (a sleep) in place of the kernels' warm-up.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -52,4 +53,63 @@ def test_a_process_that_ends_while_the_kernels_compile_waits_for_the_compile(tmp
     assert mark.exists(), "the interpreter exited with the compile thread still running"
     assert mark.read_text() == "done before finalisation"
     assert "still compiling" in r.stderr, r.stderr
+
+
+def test_mocapd_run_stopped_while_the_kernels_compile_exits_at_once_after_its_shutdown(tmp_path):
+    """``python -m mocapd.daemon.cli run`` (through :func:`~mocapd.daemon.cli.entry`), a real service and a real StreamingFitter
+    (fake camera and sink, a "compile" of 120 s): SIGTERM while it compiles gives the ordered
+    shutdown (the sink's close, "stopped in"), exit status 0, every buffered line of stdout
+    and stderr, no wait for the compile and no interpreter exit (its exit functions) beside it."""
+    cfg = tmp_path / "m.toml"
+    cfg.write_text('[daemon]\nshutdown_timeout_s = 2.0\n[[cameras]]\nname = "cam0"\nkind = "fake"\n'
+                   'read_timeout_s = 0.2\nreconnect_max_s = 0.2\n[metrics]\nenabled = false\n'
+                   '[preview]\nenabled = false\n')
+    r, took = _python(f"""
+        import atexit, os, runpy, signal, sys, threading, time
+        sys.path[:0] = [{str(TESTS)!r}, {str(TESTS.parent)!r}]
+        from daemon_fakes import FakeRig, FakeSink, make_components
+        import mocapd.daemon.service as service
+        from mocapd.fitting.streaming import StreamingFitter
+        from mocapd.fitting.toy_body import make_toy_body
+
+        StreamingFitter._warm_up_kernels = lambda self: time.sleep(120.0)
+
+        class Sink(FakeSink):
+            def stop(self, timeout=1.0):
+                super().stop(timeout)  # (its safe state)
+                # stdout is a pipe: block-buffered, not flushed yet
+                print(f"sink safe after {{len(self.received)}} poses", end="")
+
+        def components():
+            fitter = StreamingFitter(make_toy_body(), compile="background")
+            return make_components(FakeRig(fps=50), [Sink()], fitter)
+
+        service.default_components = components
+        # (registered last, so first to run of the exit functions: the interpreter's exit began)
+        atexit.register(lambda: open({str(tmp_path / "finalised")!r}, "w").close())
+        def stop():  # once the service handles SIGTERM and frames went through the fitter
+            while signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+                time.sleep(0.05)
+            time.sleep(2.0)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+        threading.Thread(target=stop, daemon=True).start()
+        sys.argv = ["mocapd", "run", "--config", {str(cfg)!r}]
+        runpy.run_module("mocapd.daemon.cli", run_name="__main__")  # as `python -m mocapd.daemon.cli`
+    """, tmp_path, timeout=100)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "shutting down" in r.stderr and "stopped in" in r.stderr, r.stderr[-3000:]
+    assert "still compiling" in r.stderr, r.stderr[-3000:]
+    assert re.fullmatch(r"sink safe after [1-9][0-9]* poses", r.stdout), r.stdout[-500:]
+    assert took < 60, f"{took:.1f} s: the process waited for the compile"
+    assert not (tmp_path / "finalised").exists(), "the interpreter's exit ran beside the compile"
+
+
+def test_the_mocapd_console_script_enters_through_entry():
+    """(``python -m mocapd.daemon.cli``: the test above; ``main`` itself returns, for callers in
+    this process, the tests.)"""
+    import tomllib
+
+    scripts = tomllib.loads((TESTS.parent / "pyproject.toml").read_text())["project"]["scripts"]
+    assert scripts["mocapd"] == "mocapd.daemon.cli:entry"
 
