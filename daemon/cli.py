@@ -72,6 +72,27 @@ def setup_logging(verbose: bool = False, level: str = "info") -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one verb; returns its exit status. ``argv`` None: the process's own command line,
+    and main is the process's entry (the console script, ``python -m mocapd.daemon.cli``).
+
+    As the process's entry it ends the process itself where the fitting kernels still compile
+    in their background thread (``mocapd run`` stopped within its first ~30-50 s on a cold
+    numba cache): the interpreter must not finalise beside that thread's LLVM (it aborted
+    there, SIGABRT, on about one clean stop in 15). The verb's shutdown is done by then
+    (sinks in their safe state, the recording closed), so the process flushes stdout, stderr
+    and the log handlers, waits for its non-daemon threads as the interpreter would, and ends
+    with ``os._exit`` and the verb's status, without waiting for the compile. A caller that
+    passes ``argv`` (the tests, in their own process) gets the status back, and the process's
+    exit, Python's own, waits for a compile still running
+    (:func:`mocapd.fitting.streaming.wait_for_compiles`)."""
+    code = _main(argv)
+    streaming = sys.modules.get("mocapd.fitting.streaming")  # (not imported: nothing compiles)
+    if argv is None and streaming is not None and streaming.compiles_running():
+        _exit_beside_compile(code)
+    return code
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     verb = next((a for a in argv if not a.startswith("-")), None)
     parser = build_parser(verb if verb in VERBS else None)
@@ -100,26 +121,6 @@ def main(argv: list[str] | None = None) -> int:
     finally:  # the root logger as it was (a caller in this process, a test, keeps its own)
         logsetup.uninstall()
         logging.getLogger().setLevel(level)
-
-
-def entry() -> None:
-    """The ``mocapd`` command's process entry (the console script, ``python -m
-    mocapd.daemon.cli``): :func:`main`, then the process's exit with its status.
-
-    Where the fitting kernels still compile in their background thread (``mocapd run`` stopped
-    within its first ~30-50 s on a cold numba cache), the interpreter must not finalise beside
-    that thread's LLVM (it aborted there, SIGABRT, on about one clean stop in 15): the verb's
-    shutdown is done by then (sinks in their safe state, the recording closed), so the process
-    flushes stdout, stderr and the log handlers, waits for its non-daemon threads as the
-    interpreter would, and ends with ``os._exit``, without waiting for the compile. Otherwise
-    (and always for callers of :func:`main` in their own process, the tests) the exit is
-    Python's own, which waits for a compile still running
-    (:func:`mocapd.fitting.streaming.wait_for_compiles`)."""
-    code = main()
-    streaming = sys.modules.get("mocapd.fitting.streaming")  # (not imported: nothing compiles)
-    if streaming is not None and streaming.compiles_running():
-        _exit_beside_compile(code)
-    sys.exit(code)
 
 
 def _exit_beside_compile(code: int) -> None:
@@ -158,4 +159,4 @@ def _quiet_stdout() -> None:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    entry()
+    sys.exit(main())

@@ -58,7 +58,7 @@ log = logging.getLogger(__name__)
 # process aborted in LLVM ("UNREACHABLE executed at Value.cpp:1278", SIGABRT) on about one
 # clean stop in 15. So a process's exit waits for them (_wait_at_exit), and the `mocapd`
 # command ends at once with os._exit after its shutdown where one still runs
-# (mocapd.daemon.cli.entry).
+# (mocapd.daemon.cli.main as the process's entry).
 _compiles: set[threading.Thread] = set()
 _compiles_lock = threading.Lock()
 _exit_hook = False

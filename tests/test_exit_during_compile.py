@@ -4,8 +4,8 @@
 stopped within its first ~30-50 s on a cold numba cache finished its ordered shutdown, then the
 interpreter finalised beside that thread's LLVM and the process aborted in LLVM
 ("UNREACHABLE executed at Value.cpp:1278", SIGABRT, core dump) on about 1 clean stop in 15.
-Now: the ``mocapd`` command (:func:`mocapd.daemon.cli.entry`) ends such a process with
-``os._exit`` once the shutdown is done and its output flushed, and any other process (a
+Now: the ``mocapd`` command (:func:`mocapd.daemon.cli.main` as the process's entry) ends such
+a process with ``os._exit`` once the shutdown is done and its output flushed, and any other process (a
 script, the tests) waits at exit for the compile to finish. Each test runs a fresh process
 with a fake "compile" (a sleep) in place of the kernels' warm-up.
 """
@@ -56,8 +56,8 @@ def test_a_process_that_ends_while_the_kernels_compile_waits_for_the_compile(tmp
 
 
 def test_mocapd_run_stopped_while_the_kernels_compile_exits_at_once_after_its_shutdown(tmp_path):
-    """``python -m mocapd.daemon.cli run`` (through :func:`~mocapd.daemon.cli.entry`), a real service and a real StreamingFitter
-    (fake camera and sink, a "compile" of 120 s): SIGTERM while it compiles gives the ordered
+    """``mocapd run`` (the console script's code: ``sys.exit(main())``), a real service and a
+    real StreamingFitter (fake camera and sink, a "compile" of 120 s): SIGTERM while it compiles gives the ordered
     shutdown (the sink's close, "stopped in"), exit status 0, every buffered line of stdout
     and stderr, no wait for the compile and no interpreter exit (its exit functions) beside it."""
     cfg = tmp_path / "m.toml"
@@ -65,7 +65,7 @@ def test_mocapd_run_stopped_while_the_kernels_compile_exits_at_once_after_its_sh
                    'read_timeout_s = 0.2\nreconnect_max_s = 0.2\n[metrics]\nenabled = false\n'
                    '[preview]\nenabled = false\n')
     r, took = _python(f"""
-        import atexit, os, runpy, signal, sys, threading, time
+        import atexit, os, signal, sys, threading, time
         sys.path[:0] = [{str(TESTS)!r}, {str(TESTS.parent)!r}]
         from daemon_fakes import FakeRig, FakeSink, make_components
         import mocapd.daemon.service as service
@@ -95,7 +95,8 @@ def test_mocapd_run_stopped_while_the_kernels_compile_exits_at_once_after_its_sh
 
         threading.Thread(target=stop, daemon=True).start()
         sys.argv = ["mocapd", "run", "--config", {str(cfg)!r}]
-        runpy.run_module("mocapd.daemon.cli", run_name="__main__")  # as `python -m mocapd.daemon.cli`
+        from mocapd.daemon.cli import main
+        sys.exit(main())  # the console script's own code (pip writes it; `python -m`: the same)
     """, tmp_path, timeout=100)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "shutting down" in r.stderr and "stopped in" in r.stderr, r.stderr[-3000:]
@@ -103,13 +104,4 @@ def test_mocapd_run_stopped_while_the_kernels_compile_exits_at_once_after_its_sh
     assert re.fullmatch(r"sink safe after [1-9][0-9]* poses", r.stdout), r.stdout[-500:]
     assert took < 60, f"{took:.1f} s: the process waited for the compile"
     assert not (tmp_path / "finalised").exists(), "the interpreter's exit ran beside the compile"
-
-
-def test_the_mocapd_console_script_enters_through_entry():
-    """(``python -m mocapd.daemon.cli``: the test above; ``main`` itself returns, for callers in
-    this process, the tests.)"""
-    import tomllib
-
-    scripts = tomllib.loads((TESTS.parent / "pyproject.toml").read_text())["project"]["scripts"]
-    assert scripts["mocapd"] == "mocapd.daemon.cli:entry"
 
