@@ -135,7 +135,7 @@ def _exit_beside_compile(code: int) -> None:
         msg = f"<6>{msg}"
     try:
         print(msg, file=sys.stderr)
-    except (OSError, ValueError):
+    except (OSError, ValueError, AttributeError):
         pass
     logging.shutdown()  # (flushes every handler)
     for stream in (sys.stdout, sys.stderr):
