@@ -39,9 +39,11 @@ camera, no calibrated rig) refuses it (``ok: false``, the reason).
 from __future__ import annotations
 
 import fcntl
+import itertools
 import json
 import logging
 import os
+import re
 import signal
 import socket
 import stat
@@ -60,6 +62,12 @@ SOCKET_NAME = "control.sock"
 METRICS_URL_NAME = "metrics.url"
 # held (flock) by the daemon that serves the socket beside it, for its whole life; holds its pid
 LOCK_NAME = "control.lock"
+# a `mocapd replay` driving hardware serves e-stop / clear / status at replay-<pid>.sock (a
+# second one of the same process: replay-<pid>-<n>.sock) in the same runtime folder; it takes
+# no control.lock (it is no daemon: one daemon per folder still holds), `mocapd estop` reaches
+# it beside the daemon
+REPLAY_SOCKET_RE = re.compile(r"replay-(\d+)(?:-\d+)?\.sock")
+_replay_sockets = itertools.count()
 # how long a reply waits for the main loop to apply an e-stop or a clear (the client waits 2 s)
 SETTLE_S = 1.5
 # {"cmd": "person", "action": ...}: what the pipeline's person check can be asked
@@ -82,6 +90,14 @@ def socket_path(rdir: str | Path | None = None) -> Path:
 
 # the shipped unit's RuntimeDirectory=mocapd: where the service listens, whoever asks
 SERVICE_SOCKET = Path("/run/mocapd") / SOCKET_NAME
+
+
+def replay_socket_path(rdir: str | Path | None = None) -> Path:
+    """Where this process's next replay serves its control socket: ``replay-<pid>.sock`` in the
+    runtime folder (``replay-<pid>-<n>.sock`` for a later one of the same process)."""
+    n = next(_replay_sockets)
+    name = f"replay-{os.getpid()}.sock" if n == 0 else f"replay-{os.getpid()}-{n}.sock"
+    return Path(rdir if rdir is not None else runtime_dir()) / name
 
 
 def client_socket_paths() -> list[Path]:
@@ -189,8 +205,9 @@ class ControlServer:
     def __init__(self, target, path: str | Path | None = None,
                  status_extra: Callable[[], dict] | None = None,
                  on_estop: Callable[[], None] | None = None,
-                 on_clear: Callable[[], None] | None = None) -> None:
+                 on_clear: Callable[[], None] | None = None, lock: bool = True) -> None:
         self.fanout = target
+        self.lock = lock  # take control.lock beside the socket (a daemon); a replay's takes none
         self.path = Path(path) if path is not None else socket_path()
         self.status_extra = status_extra
         self.on_estop, self.on_clear = on_estop, on_clear
@@ -207,7 +224,8 @@ class ControlServer:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
             check_runtime_dir(self.path.parent)
-            self._lock_fd = _take_lock(self.path.parent / LOCK_NAME, self.path)
+            if self.lock:
+                self._lock_fd = _take_lock(self.path.parent / LOCK_NAME, self.path)
             s = None
             try:
                 if os.path.lexists(self.path):
@@ -439,11 +457,12 @@ def _take_lock(lock: Path, sock: Path) -> int:
 
 
 def start_control(target, path: str | Path | None = None, status_extra=None, on_estop=None,
-                  on_clear=None) -> ControlServer:
+                  on_clear=None, lock: bool = True) -> ControlServer:
     """What the daemon calls once its sinks exist; ``.stop()`` the result at shutdown.
 
-    Raises :class:`ControlInUse` when another daemon already serves that socket."""
-    return ControlServer(target, path, status_extra, on_estop, on_clear).start()
+    Raises :class:`ControlInUse` when another daemon already serves that socket (``lock=False``,
+    a replay's own socket: only when something listens there)."""
+    return ControlServer(target, path, status_extra, on_estop, on_clear, lock).start()
 
 
 def install_estop_signal(fanout, signum: int = signal.SIGUSR1) -> Callable[[], None]:
@@ -476,6 +495,94 @@ def ask_daemon(verb: str, cmd: str, path: str | Path | None = None, **fields) ->
         print(f"mocapd {verb}: daemon refused: {reply.get('error')}", file=sys.stderr)
         return None
     return reply
+
+
+def control_sockets(folder: Path) -> list[Path]:
+    """The control sockets in a runtime folder: the daemon's ``control.sock`` (where there is
+    one), then each replay's ``replay-<pid>.sock``, by pid."""
+    out = [folder / SOCKET_NAME] if _exists(folder / SOCKET_NAME) else []
+    try:
+        names = os.listdir(folder)
+    except OSError:  # no folder, or one this user may not look into
+        names = []
+    reps = [(int(m.group(1)), n) for n in names if (m := REPLAY_SOCKET_RE.fullmatch(n))]
+    return out + [folder / n for _, n in sorted(reps)]
+
+
+def estop_targets(clear: bool = False) -> tuple[list[Path], list[Path]]:
+    """The control sockets ``mocapd estop`` talks to (without ``--socket``), and those a clear
+    leaves alone. An e-stop (or ``--status``) goes to every socket of every folder of
+    :func:`client_socket_paths` (the daemon's and each replay's: whatever drives hardware
+    here must stop); a clear only to those of the first folder that has any (one's own before
+    the system service's, as a daemon is found: a clear meant for one's own daemon or replay
+    must not lift the service's e-stop)."""
+    found = [control_sockets(p.parent) for p in client_socket_paths()]
+    if not clear:
+        return [p for f in found for p in f], []
+    first = next((i for i, f in enumerate(found) if f), len(found))
+    return (found[first] if first < len(found) else []), [p for f in found[first + 1:] for p in f]
+
+
+def replay_pid(path: Path) -> int | None:
+    """The pid a replay's socket is named by (``replay-<pid>.sock``), None for another name."""
+    m = REPLAY_SOCKET_RE.fullmatch(Path(path).name)
+    return int(m.group(1)) if m else None
+
+
+def remove_stale_replay_socket(path: Path) -> bool:
+    """Remove a replay's socket that nobody listens on and whose process is gone (a replay
+    killed outright leaves it behind); True when it was removed. A daemon's ``control.sock``
+    is never removed here (its next daemon replaces it, under its lock)."""
+    pid = replay_pid(path)
+    if pid is None:
+        return False
+    try:
+        os.kill(pid, 0)
+        return False  # that process runs: not ours to take its socket away
+    except ProcessLookupError:
+        pass
+    except OSError:  # (another user's process: it runs)
+        return False
+    try:
+        st = os.lstat(path)
+        if not stat.S_ISSOCK(st.st_mode) or _probe(path)[0] != "stale":
+            return False
+        now = os.lstat(path)
+        if (now.st_dev, now.st_ino) != (st.st_dev, st.st_ino):
+            return False
+        path.unlink()
+    except OSError:
+        return False
+    return True
+
+
+def is_stale(e: BaseException) -> bool:
+    """A :func:`send_command` failure that means nobody serves that socket any more (nothing
+    there, connection refused), not one that could not be reached."""
+    return isinstance(e, DeviceNotAvailable) and isinstance(e.__cause__, (FileNotFoundError, ConnectionRefusedError))
+
+
+def send_all(cmd: str, paths: list[Path], timeout: float = 2.0) -> list[tuple[Path, dict | None, MocapError | None]]:
+    """:func:`send_command` to every socket of ``paths`` at once (one thread each: a slow one
+    does not hold up the others' e-stop); (path, reply, None) or (path, None, the error), in
+    the order of ``paths``."""
+    out: list = [None] * len(paths)
+
+    def one(i: int, p: Path) -> None:
+        try:
+            out[i] = (p, send_command(cmd, p, timeout=timeout), None)
+        except MocapError as e:
+            out[i] = (p, None, e)
+        except Exception as e:  # noqa: BLE001 - every socket gets its answer or its error
+            out[i] = (p, None, MocapError(f"control socket {p}: {type(e).__name__}: {e}"))
+
+    ts = [threading.Thread(target=one, args=(i, p), daemon=True) for i, p in enumerate(paths)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(timeout + 5.0)
+    return [r if r is not None else (p, None, MocapError(f"control socket {p}: no answer"))
+            for p, r in zip(paths, out, strict=True)]
 
 
 def send_command(cmd: str, path: str | Path | None = None, timeout: float = 2.0, **fields) -> dict:

@@ -410,17 +410,18 @@ class _EstopOnSigusr1:
         import signal
 
         self.pipe, self.tripped, self._old = pipe, False, None
+        self.latch = None  # the sinks' latch as soon as their fan-out is made (_ReplayControl.made)
         if threading.current_thread() is threading.main_thread():
             self._old = signal.signal(signal.SIGUSR1, self._handle)
 
     def _handle(self, _sig, _frame) -> None:  # attribute writes only
         self.tripped = True
-        latch = self.pipe.estop_latch
+        latch = self.latch if self.latch is not None else self.pipe.estop_latch
         if latch is not None:
             latch.trip("SIGUSR1")
 
     def started(self) -> None:
-        latch = self.pipe.estop_latch
+        latch = self.latch if self.latch is not None else self.pipe.estop_latch
         if self.tripped and latch is not None:
             latch.trip("SIGUSR1")
 
@@ -430,6 +431,78 @@ class _EstopOnSigusr1:
         if self._old is not None:
             signal.signal(signal.SIGUSR1, self._old)
             self._old = None
+
+
+class _ReplayControl:
+    """What a replay's control socket (``replay-<pid>.sock`` beside the daemon's, see
+    :mod:`mocapd.daemon.control`) talks to: ``mocapd estop`` latches the replay's sinks' e-stop,
+    ``--clear`` clears it (refused while an ``estop_input`` is active), ``--status`` reads it,
+    as the daemon's. It is served before the sinks exist and until they have stopped: an
+    e-stop asked before their fan-out is made (or a SIGUSR1) is tripped into its latch as it
+    is made (:meth:`made`), before any sink connects."""
+
+    def __init__(self, usr1: _EstopOnSigusr1) -> None:
+        self.usr1 = usr1
+        self.fanout = None
+        self.asked = False  # an e-stop asked for before the fan-out was made
+
+    def made(self, fanout):
+        self.fanout = fanout  # (first: an e-stop asked from now on goes to it)
+        latch = getattr(fanout, "latch", None)
+        self.usr1.latch = latch
+        if self.usr1.tripped and latch is not None:
+            latch.trip("SIGUSR1")
+        if self.asked:
+            fanout.estop(latched=True, reason="mocapd estop")
+        return fanout
+
+    def estop(self, latched: bool = True) -> None:
+        if not latched:
+            self.clear_estop()
+            return
+        self.asked = True
+        if (f := self.fanout) is not None:
+            f.estop(latched=True, reason="mocapd estop")
+
+    def clear_estop(self) -> bool:
+        self.asked = False
+        f = self.fanout
+        fn = getattr(f, "clear_estop", None)
+        return fn() is not False if fn is not None else True
+
+    @property
+    def estopped(self) -> bool:
+        v = getattr(self.fanout, "estopped", None)
+        return bool(v) if isinstance(v, bool) else self.asked or self.usr1.tripped
+
+    @property
+    def latch(self):
+        return getattr(self.fanout, "latch", None)
+
+    def stats(self) -> dict:
+        f = self.fanout
+        st = f.stats() if f is not None and hasattr(f, "stats") else {}
+        return {"sinks": st if isinstance(st, dict) else {}}
+
+
+def _serve_replay_control(ctl: _ReplayControl, hardware: list[str], inputs: list[str]):
+    """Serve ``ctl`` at this replay's control socket (:func:`control.replay_socket_path`).
+    A replay driving hardware that ``mocapd estop`` could not stop does not start, as the
+    daemon does not: MocapError naming the socket and what is wrong (a folder someone else
+    could write, a path too long), and how to get one."""
+    from mocapd.daemon.control import replay_socket_path, start_control
+    from mocapd.daemon.errors import DeviceNotAvailable
+
+    path = replay_socket_path()
+    try:
+        srv = start_control(ctl, path, lock=False,
+                            status_extra=lambda: {"status": f"replay of {', '.join(inputs)}"})
+    except DeviceNotAvailable as e:
+        raise MocapError(f"control socket: {e}; this replay drives hardware ({', '.join(hardware)}), which "
+                         "`mocapd estop` must be able to stop: refusing to start (set MOCAPD_RUNTIME_DIR to a "
+                         "folder this user owns, or --no-outputs)") from e
+    log.info("e-stop: `mocapd estop` reaches this replay's outputs at %s", path)
+    return srv
 
 
 def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = None,
@@ -473,22 +546,33 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
         if budget.full:
             enough.set()
 
-    pipe = Pipeline(cfg, _replay_components(comp, budget, max_frames, sources), lossless=fast, data_time=True,
-                    on_result=collect, recording_path=out_recording, calibration=calibration,
-                    keypoints_only=keypoints_only)
+    rcomp = _replay_components(comp, budget, max_frames, sources)
+    make_fanout = rcomp.make_fanout
+    pipe = Pipeline(cfg, dataclasses.replace(rcomp, make_fanout=lambda sinks: ctl.made(make_fanout(sinks))),
+                    lossless=fast, data_time=True, on_result=collect, recording_path=out_recording,
+                    calibration=calibration, keypoints_only=keypoints_only)
     if preview is not None:
         preview.watch(pipe)
         if getattr(preview, "on_estop", False) is None:  # the page's button stops this replay's sinks
             preview.on_estop = pipe.estop
+    usr1 = _EstopOnSigusr1(pipe)
+    ctl = _ReplayControl(usr1)
+    server = None
     t0 = time.perf_counter()
-    usr1, usr1_latched = _EstopOnSigusr1(pipe), False
+    latched = False  # as last said in the log
     try:
+        if hardware and not keypoints_only:  # (before any sink: `mocapd estop` reaches them from the start)
+            server = _serve_replay_control(ctl, hardware, [c.path or c.name for c in cfg.cameras])
         pipe.start()
         usr1.started()
         while not pipe.wait_done(0.2):
-            if usr1.tripped and not usr1_latched:
-                usr1_latched = True
-                log.warning("SIGUSR1: e-stop latched: the outputs are off for the rest of the replay (which goes on)")
+            if pipe.estopped != latched:
+                latched = pipe.estopped
+                if latched:
+                    log.warning("e-stop latched (%s): the outputs are off (safe-off) while the replay goes on; "
+                                "`mocapd estop --clear` resumes them", pipe.estop_reason or "estop")
+                else:
+                    log.warning("e-stop cleared: the outputs resume (with a ramp)")
             if enough.is_set() or pipe.source_errors:
                 break
             if stop is not None and stop.is_set():
@@ -500,6 +584,8 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
             pipe.stop(timeout=cfg.daemon.shutdown_timeout_s + (30.0 if fast else 0.0))
         finally:
             usr1()
+            if server is not None:  # (after the sinks' stop: an e-stop reaches their ease to neutral)
+                server.stop()
     wall = time.perf_counter() - t0
     errors = pipe.source_errors
     if errors:
@@ -524,7 +610,8 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
                      getattr(pipe, "recording_file", None),
                      {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete,
                       "skipped": skipped, "skipped_depth": skipped_depth, "before_start": before_start, **timing,
-                      "gender": getattr(body, "gender", None), "output_losses": pipe.output_losses()},
+                      "gender": getattr(body, "gender", None), "output_losses": pipe.output_losses(),
+                      "estop": (pipe.estop_reason or "estop") if pipe.estopped else ""},
                      pipe.calibration_in_use())
 
 
@@ -712,6 +799,8 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         if st.get("errors") and st.get("last_error"):  # (why: a port held by a running daemon, ...)
             row += f"; last error: {st['last_error']}"
         rows.append((f"sink {name}", row))
+    if run.extra.get("estop"):  # (mocapd estop, SIGUSR1, the page: its outputs ended in their safe-off)
+        rows.append(("e-stop", f"latched ({run.extra['estop']}) at the end: the outputs were off"))
     for name, why in run.extra.get("output_losses", {}).items():
         rows.append((f"output {name} lost data", why))
     for name, note in run.extra.get("incomplete", {}).items():

@@ -121,3 +121,59 @@ def test_a_fast_replay_says_its_hardware_outputs_do_not_follow_the_recorded_timi
         assert bool(said) == fast, said
         if fast:
             assert "odrive" in said[0] and "--realtime" in said[0]
+
+
+def _start_replay_on_a_bus(tmp_path, channel: str, env: dict):
+    vid = tmp_path / "cam0.mp4"
+    vid.write_bytes(b"")
+    (tmp_path / "replay.toml").write_text(CONFIG.replace('"usr1"', f'"{channel}"'))
+    script = tmp_path / "run.py"
+    tests = Path(__file__).parent
+    script.write_text(_REPLAY_ON_A_BUS.replace('"usr1"', f'"{channel}"').format(tests=str(tests),
+                                                                               root=str(tests.parent)))
+    out = tmp_path / "p.npz"
+    proc = subprocess.Popen([sys.executable, str(script), "replay", "-c", str(tmp_path / "replay.toml"), str(vid),
+                             "--realtime", "--out-poses", str(out)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env)
+    return proc, out
+
+
+def test_mocapd_estop_reaches_a_replay_driving_hardware(tmp_path, monkeypatch, capsys):
+    """`mocapd estop` talked only to the daemon's control socket: a replay driving an ODrive went
+    on commanding it ("no running mocapd", exit 1). A replay with hardware outputs serves a
+    control socket of its own beside the daemon's (replay-<pid>.sock); `mocapd estop` latches
+    it (the node is set idle, the replay goes on and says so), `--status` reads it and
+    `--clear` clears it (closed loop again, with the ramp)."""
+    import os
+
+    from mocapd.daemon.cli import main as cli_main
+
+    run = tmp_path / "run"
+    monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(run))
+    proc, out = _start_replay_on_a_bus(tmp_path, "estopsock", {**os.environ, "MOCAPD_RUNTIME_DIR": str(run)})
+    try:
+        assert proc.stdout.readline().split()[:2] == ["state", "8"]  # closed loop at the connect
+        assert proc.stdout.readline().strip() == "processing"
+        assert sorted(p.name for p in run.glob("*.sock")) == [f"replay-{proc.pid}.sock"]
+        assert oct((run / f"replay-{proc.pid}.sock").stat().st_mode & 0o777) == "0o600"
+        assert cli_main(["estop"]) == 0
+        said = capsys.readouterr().out
+        assert "e-stop LATCHED (mocapd estop)" in said and f"replay pid {proc.pid}" in said, said
+        line = proc.stdout.readline().split()  # the e-stop's off, while the replay runs on
+        assert line[:2] == ["state", "1"], (line, proc.poll())
+        assert proc.poll() is None
+        assert cli_main(["estop", "--status"]) == 0
+        assert "e-stop LATCHED (mocapd estop)" in capsys.readouterr().out
+        assert cli_main(["estop", "--clear"]) == 0
+        assert "e-stop clear" in capsys.readouterr().out
+        line = proc.stdout.readline().split()  # enabled again after the clear
+        assert line[:2] == ["state", "8"], (line, proc.poll())
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "e-stop latched (mocapd estop)" in stderr and "e-stop cleared" in stderr, stderr
+    assert f"poses: {out}" in stdout
+    assert not list(run.glob("*.sock"))  # its socket goes with it
