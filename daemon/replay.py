@@ -444,7 +444,20 @@ class _ReplayControl:
     def __init__(self, usr1: _EstopOnSigusr1) -> None:
         self.usr1 = usr1
         self.fanout = None
-        self.asked = False  # an e-stop asked for before the fan-out was made
+        self.asked: str | bool = False  # who asked for an e-stop (its reason), False: nobody
+        self.said = False  # the e-stop state the log last said
+
+    def say(self, latched: bool, reason: str = "") -> None:
+        """Log the e-stop's change (once: the socket's request at once, what else tripped or
+        cleared it as the replay's loop sees it)."""
+        if latched == self.said:
+            return
+        self.said = latched
+        if latched:
+            log.warning("e-stop latched (%s): the outputs are off (safe-off) while the replay goes on; "
+                        "`mocapd estop --clear` resumes them", reason or "estop")
+        else:
+            log.warning("e-stop cleared: the outputs resume (with a ramp)")
 
     def made(self, fanout):
         self.fanout = fanout  # (first: an e-stop asked from now on goes to it)
@@ -453,22 +466,26 @@ class _ReplayControl:
         if self.usr1.tripped and latch is not None:
             latch.trip("SIGUSR1")
         if self.asked:
-            fanout.estop(latched=True, reason="mocapd estop")
+            fanout.estop(latched=True, reason=self.asked)
         return fanout
 
-    def estop(self, latched: bool = True) -> None:
+    def estop(self, latched: bool = True, reason: str = "mocapd estop") -> None:
         if not latched:
             self.clear_estop()
             return
-        self.asked = True
+        self.asked = reason
         if (f := self.fanout) is not None:
-            f.estop(latched=True, reason="mocapd estop")
+            f.estop(latched=True, reason=reason)
+        self.say(True, reason)
 
     def clear_estop(self) -> bool:
         self.asked = False
         f = self.fanout
         fn = getattr(f, "clear_estop", None)
-        return fn() is not False if fn is not None else True
+        ok = fn() is not False if fn is not None else True
+        if ok:
+            self.say(False)
+        return ok
 
     @property
     def estopped(self) -> bool:
@@ -551,28 +568,21 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     pipe = Pipeline(cfg, dataclasses.replace(rcomp, make_fanout=lambda sinks: ctl.made(make_fanout(sinks))),
                     lossless=fast, data_time=True, on_result=collect, recording_path=out_recording,
                     calibration=calibration, keypoints_only=keypoints_only)
+    usr1 = _EstopOnSigusr1(pipe)
+    ctl = _ReplayControl(usr1)
     if preview is not None:
         preview.watch(pipe)
         if getattr(preview, "on_estop", False) is None:  # the page's button stops this replay's sinks
-            preview.on_estop = pipe.estop
-    usr1 = _EstopOnSigusr1(pipe)
-    ctl = _ReplayControl(usr1)
+            preview.on_estop = lambda: ctl.estop(reason="preview page")
     server = None
     t0 = time.perf_counter()
-    latched = False  # as last said in the log
     try:
         if hardware and not keypoints_only:  # (before any sink: `mocapd estop` reaches them from the start)
             server = _serve_replay_control(ctl, hardware, [c.path or c.name for c in cfg.cameras])
         pipe.start()
         usr1.started()
         while not pipe.wait_done(0.2):
-            if pipe.estopped != latched:
-                latched = pipe.estopped
-                if latched:
-                    log.warning("e-stop latched (%s): the outputs are off (safe-off) while the replay goes on; "
-                                "`mocapd estop --clear` resumes them", pipe.estop_reason or "estop")
-                else:
-                    log.warning("e-stop cleared: the outputs resume (with a ramp)")
+            ctl.say(pipe.estopped, pipe.estop_reason)  # (SIGUSR1, an estop_input: as the loop sees them)
             if enough.is_set() or pipe.source_errors:
                 break
             if stop is not None and stop.is_set():

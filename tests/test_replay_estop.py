@@ -3,6 +3,7 @@ replay's sinks' e-stop as it does the daemon's. It killed ``mocapd replay`` outr
 default action): no safe-off, an ODrive left in closed loop on its last command, and no
 POSES.npz. A fake ODrive on python-can's virtual bus, in the replay's process, says what it got."""
 
+import dataclasses
 import signal
 import subprocess
 import sys
@@ -177,3 +178,93 @@ def test_mocapd_estop_reaches_a_replay_driving_hardware(tmp_path, monkeypatch, c
     assert "e-stop latched (mocapd estop)" in stderr and "e-stop cleared" in stderr, stderr
     assert f"poses: {out}" in stdout
     assert not list(run.glob("*.sock"))  # its socket goes with it
+
+
+class _Rec:
+    """A fan-out's latch as the sinks share it (the real one), without sinks."""
+
+    def __init__(self):
+        from mocapd.daemon.sinks import SinkFanout
+
+        self.fan = SinkFanout([])
+
+
+def test_an_estop_asked_before_the_replay_s_sinks_exist_latches_them_as_they_are_made():
+    """The replay's control socket (and SIGUSR1) is up before the pipeline builds its sinks (the
+    models load first): an e-stop then was a flag the sinks never saw (`mocapd estop` answered
+    LATCHED, the actuators were enabled and driven); it is tripped into their latch as their
+    fan-out is made, before they start."""
+    from mocapd.daemon.replay import _EstopOnSigusr1, _ReplayControl
+
+    class Pipe:
+        estop_latch = None
+
+    usr1 = _EstopOnSigusr1(Pipe())
+    usr1()  # (restore the handler: only the object's bookkeeping is used here)
+    ctl = _ReplayControl(usr1)
+    ctl.estop(reason="mocapd estop")
+    assert ctl.estopped  # the reply says what holds: latched
+    fan = _Rec().fan
+    assert ctl.made(fan) is fan and fan.estopped and fan.latch.reason == "mocapd estop"
+    assert ctl.clear_estop() and not fan.estopped and not ctl.estopped
+    # a SIGUSR1 before the fan-out: into its latch too, and later ones straight to it
+    usr1 = _EstopOnSigusr1(Pipe())
+    usr1()
+    usr1.tripped = True
+    fan2 = _ReplayControl(usr1).made(_Rec().fan)
+    assert fan2.estopped and fan2.latch.reason == "SIGUSR1"
+    fan2.latch.clear()
+    usr1._handle(None, None)
+    assert fan2.latch.tripped
+
+
+def test_the_preview_button_stops_a_replay_s_outputs_and_says_who(tmp_path):
+    """The page's button in a replay latched with the reason "estop" (the daemon's says
+    "preview page"); the summary now says the outputs ended latched, and by whom."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from daemon_fakes import FakeRig, make_components
+
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.replay import replay_config, run_replay, summary_rows
+    from mocapd.daemon.sinks import SinkFanout
+
+    class Page:
+        on_estop = None
+
+        def watch(self, pipe):
+            pass
+
+    page = Page()
+    vid = tmp_path / "cam0.mp4"
+    vid.write_bytes(b"")
+    cfg = replay_config([vid], load_config(None))
+    comp = dataclasses.replace(make_components(FakeRig(fps=30, file_time=True), []), make_fanout=SinkFanout)
+    run = run_replay(cfg, max_frames=6, components=comp, preview=page,
+                     on_result=lambda r: page.on_estop() if r.seq == 2 else None)
+    assert run.extra["estop"] == "preview page"
+    assert ("e-stop", "latched (preview page) at the end: the outputs were off") in summary_rows(run)
+
+
+def test_a_replay_driving_hardware_refuses_a_folder_someone_else_could_write(tmp_path, monkeypatch):
+    """As the daemon: actuators that `mocapd estop` could not stop are not started."""
+    import pytest
+
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.errors import MocapError
+    from mocapd.daemon.replay import replay_config, run_replay
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from daemon_fakes import FakeRig, FakeSink, make_components
+
+    bad = tmp_path / "shared"
+    bad.mkdir(mode=0o777)
+    bad.chmod(0o777)
+    monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(bad))
+    (tmp_path / "replay.toml").write_text(CONFIG)
+    vid = tmp_path / "cam0.mp4"
+    vid.write_bytes(b"")
+    cfg = replay_config([vid], load_config(tmp_path / "replay.toml"))
+    sink = FakeSink()
+    with pytest.raises(MocapError, match=r"writable by everyone.*drives hardware \(odrive\).*MOCAPD_RUNTIME_DIR"):
+        run_replay(cfg, components=make_components(FakeRig(fps=30, file_time=True), [sink]))
+    assert not list(bad.iterdir()) and sink._t is None and not sink.received  # nothing served, nothing started
