@@ -35,7 +35,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "status": ("mocapd.daemon.cli_status", "print a running daemon's metrics as a table"),
     "check-config": ("mocapd.daemon.cli_check_config", "validate a config file"),
     "warm": ("mocapd.daemon.cli_warm", "compile the fitting kernels into numba's disk cache (once per install)"),
-    "estop": ("mocapd.daemon.cli_estop", "latch (or clear) the emergency stop of a running daemon"),
+    "estop": ("mocapd.daemon.cli_estop", "latch (or clear) the emergency stop of the running daemon and replays"),
     "person": ("mocapd.daemon.cli_person", "whom a running daemon follows (several people in view); --next, --reacquire"),
     "recover": ("mocapd.daemon.cli_recover", "write the npz of an AMASS take a crash interrupted"),
 }

@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import sys
 
-from mocapd.daemon.control import SERVICE_SOCKET, ask_daemon, socket_path
+from mocapd.daemon.control import ask_daemon, client_socket_paths
 
 
 def add_arguments(p) -> None:
@@ -28,9 +28,10 @@ def add_arguments(p) -> None:
     g.add_argument("--clear", action="store_true", help="clear a latched e-stop (motion resumes with a ramp)")
     g.add_argument("--status", action="store_true", help="only print whether the e-stop is latched")
     p.add_argument("--socket", default=None,
-                   help=f"only this control socket (default: {socket_path()} and every replay's "
-                        f"replay-<pid>.sock beside it; when no daemon or replay answers there, the "
-                        f"system service's {SERVICE_SOCKET} and those beside it)")
+                   help="only this control socket (default: every daemon's and replay's socket, "
+                        "control.sock and replay-<pid>.sock, in "
+                        + " and in ".join(str(c.parent) for c in client_socket_paths())
+                        + "; a --clear only those of the first folder that has any)")
     p.add_argument("--json", action="store_true",
                    help="print the reply as JSON (without --socket: with its \"socket\"; a list when "
                         "several answered)")
