@@ -98,7 +98,7 @@ def _every_socket(cmd: str, as_json: bool) -> int:
         print(f"mocapd estop: not cleared: {path} (another runtime folder's: mocapd estop --clear --socket "
               f"{path})", file=sys.stderr)
     if not answered and rc == 0:
-        tried = control.client_socket_paths()
+        tried = targets or control.client_socket_paths()
         print("mocapd estop: no running mocapd at " + " or ".join(map(str, tried))
               + " (nor a replay driving hardware beside it; --socket names another)", file=sys.stderr)
         return 1
