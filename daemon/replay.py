@@ -446,6 +446,7 @@ class _ReplayControl:
         self.fanout = None
         self.asked: str | bool = False  # who asked for an e-stop (its reason), False: nobody
         self.said = False  # the e-stop state the log last said
+        self.served = False  # its control socket is up (hardware outputs): `mocapd estop --clear` reaches it
 
     def say(self, latched: bool, reason: str = "") -> None:
         """Log the e-stop's change (once: the socket's request at once, what else tripped or
@@ -454,8 +455,9 @@ class _ReplayControl:
             return
         self.said = latched
         if latched:
-            log.warning("e-stop latched (%s): the outputs are off (safe-off) while the replay goes on; "
-                        "`mocapd estop --clear` resumes them", reason or "estop")
+            log.warning("e-stop latched (%s): the outputs are off (safe-off) while the replay goes on%s",
+                        reason or "estop", "; `mocapd estop --clear` resumes them" if self.served else
+                        " (to its end)")
         else:
             log.warning("e-stop cleared: the outputs resume (with a ramp)")
 
@@ -579,6 +581,7 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
     try:
         if hardware and not keypoints_only:  # (before any sink: `mocapd estop` reaches them from the start)
             server = _serve_replay_control(ctl, hardware, [c.path or c.name for c in cfg.cameras])
+            ctl.served = True
         pipe.start()
         usr1.started()
         while not pipe.wait_done(0.2):

@@ -218,7 +218,7 @@ def test_an_estop_asked_before_the_replay_s_sinks_exist_latches_them_as_they_are
     assert fan2.latch.tripped
 
 
-def test_the_preview_button_stops_a_replay_s_outputs_and_says_who(tmp_path):
+def test_the_preview_button_stops_a_replay_s_outputs_and_says_who(tmp_path, caplog):
     """The page's button in a replay latched with the reason "estop" (the daemon's says
     "preview page"); the summary now says the outputs ended latched, and by whom."""
     sys.path.insert(0, str(Path(__file__).parent))
@@ -239,9 +239,15 @@ def test_the_preview_button_stops_a_replay_s_outputs_and_says_who(tmp_path):
     vid.write_bytes(b"")
     cfg = replay_config([vid], load_config(None))
     comp = dataclasses.replace(make_components(FakeRig(fps=30, file_time=True), []), make_fanout=SinkFanout)
-    run = run_replay(cfg, max_frames=6, components=comp, preview=page,
-                     on_result=lambda r: page.on_estop() if r.seq == 2 else None)
+    import logging
+
+    with caplog.at_level(logging.WARNING, logger="mocapd"):
+        run = run_replay(cfg, max_frames=6, components=comp, preview=page,
+                         on_result=lambda r: page.on_estop() if r.seq == 2 else None)
     assert run.extra["estop"] == "preview page"
+    # no hardware, no control socket: the log does not offer a clear that would reach nothing
+    said = [r.getMessage() for r in caplog.records if "e-stop latched" in r.getMessage()]
+    assert len(said) == 1 and said[0].endswith("(to its end)") and "--clear" not in said[0], said
     assert ("e-stop", "latched (preview page) at the end: the outputs were off") in summary_rows(run)
 
 
