@@ -129,7 +129,7 @@ def test_numpy_path_compiles_nothing(tmp_path):
             ms.append((time.perf_counter() - t0) * 1e3)
         assert p.tracking == "tracking" and f.path == "numpy", (p.tracking, f.path)
         print("compiles", seen)
-        print("ms", max(ms[1:]))
+        print("ms", sorted(ms[1:])[len(ms[1:]) // 2])
         gate.set()  # (the process's exit waits for a compile still running)
     """)
     env = {"NUMBA_CACHE_DIR": str(tmp_path), "PATH": "/usr/bin:/bin"}
@@ -137,7 +137,9 @@ def test_numpy_path_compiles_nothing(tmp_path):
                        env=env)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert "compiles []" in r.stdout, r.stdout
-    assert float(r.stdout.split("ms ")[1]) < 200  # a few ms; generous for a loaded machine
+    # a few ms a frame (the median of four, so one descheduled frame does not count); a lazy
+    # compile would take seconds
+    assert float(r.stdout.split("ms ")[1]) < 500
 
 
 def test_python_twin_matches_kernel():
