@@ -216,6 +216,7 @@ class FilterConfig(Section):
     max_jump_m: float = Field(0.3, ge=0, description="a 3D keypoint farther than max(max_jump_m, max_speed_mps x the time since it was last accepted) from where it was last accepted is held out of that frame, before the filter (a view that put one foot on the other, rays paired wrongly); 0 = off")
     max_speed_mps: float = Field(6.0, ge=0, description="see max_jump_m: the speed allowance of the jump gate (m/s)")
     jump_hold_frames: int = Field(3, ge=0, description="a keypoint held out this many frames in a row is accepted on the next (it really moved)")
+    cut_min_similarity: float = Field(0.8, ge=0, lt=1, description="a camera's frame whose picture is less like its previous frame's than this (normalised cross-correlation of 32x32 grey thumbnails, the best over shifts of ~6 % of the picture; 1 = the same) is a cut (an edited video, a camera knocked or re-aimed): the person's region, the fusion and the fit restart there, as after a loss (the pose 'reacquired'); the Pose2Sim demo's continuous footage >= 0.998, a cut between two of its views 0.63; 0 = off")
     lost_after_s: float = Field(0.5, gt=0, description="no good pose for this long → tracking lost")
     min_tracked_keypoints: int = Field(8, ge=1, le=26, description="fewer confident keypoints counts as no pose")
 

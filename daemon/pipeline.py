@@ -51,7 +51,7 @@ from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, Recording
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
 from mocapd.fitting import rotations as rot
-from mocapd.fitting.filters import JumpGate, OneEuroFilter, TrackingState
+from mocapd.fitting.filters import CutDetector, JumpGate, OneEuroFilter, TrackingState
 from mocapd.fitting.types import (
     HALPE_INDEX,
     LR_GROUP_NAMES,
@@ -225,6 +225,7 @@ class _View:
     frame: Any
     kp: Keypoints2p5D | None
     trace: Trace
+    cut: float | None = None  # the picture's similarity to the camera's last one, where it was a cut
 
 
 _EOS = object()  # end of one camera's views (fusion inbox)
@@ -473,6 +474,10 @@ class _CameraWorker:
         self.reanchors = 0  # times this camera's clock was followed back (or past a bad stamp)
         self._episodes = 0
         self.detector = None
+        # a hard cut in this camera's pictures (filter.cut_min_similarity): the perception thread's
+        mcut = pipe.cfg.filter.cut_min_similarity
+        self._cuts = CutDetector(mcut) if mcut > 0 else None
+        self.cuts = 0  # frames that were a cut
         # why this camera's source gave up for good (a file that cannot be opened or decoded)
         self.error: str | None = None
         self.read_fault: str | None = None  # why a file's read failed mid-run, ending it
@@ -784,6 +789,7 @@ class _CameraWorker:
                 continue
             trace.pick_ns = time.monotonic_ns()
             t0 = time.perf_counter()
+            cut = self._cut(f)
             try:
                 kp = self.detector.process(f)
             except Exception as e:  # a stage fault never ends the daemon: report, go on
@@ -798,7 +804,24 @@ class _CameraWorker:
                 p._dispatch.offer(f"kp:{self.name}", (self.name, kp))
                 if p._recorder is not None:
                     p._recorder.put("write_keypoints", kp)
-            p._perc_results.put((self.name, _View(f, kp, trace)))
+            p._perc_results.put((self.name, _View(f, kp, trace, cut)))
+
+    def _cut(self, f) -> float | None:
+        """The frame's picture similarity when it is a cut (else None); the detector then
+        forgets the region it followed: the person is wherever the new picture has them."""
+        if self._cuts is None:
+            return None
+        try:
+            if not self._cuts(f.image_bgr):
+                return None
+        except Exception as e:  # (never the frame's end: it is perceived as it is)
+            _stage_error(f"cut check {self.name}", e)
+            return None
+        self.cuts += 1
+        restart = getattr(self.detector, "restart", None)
+        if restart is not None:
+            restart()
+        return self._cuts.similarity
 
     @property
     def late_skipped(self) -> int:
@@ -825,7 +848,7 @@ class _CameraWorker:
                 # inside read, a webcam unplugged), else none known (no frame within read_timeout_s)
                 "down_reason": None if self.up else (self.error or self.read_fault or self.fault
                                                      or (src_stats or {}).get("last_error") or None),
-                "uncalibrated_frames": self.uncalibrated,
+                "uncalibrated_frames": self.uncalibrated, "cuts": self.cuts,
                 "person_detections": _count(getattr(det, "detections", 0)),
                 "person_losses": _count(getattr(det, "losses", 0))}
 
@@ -952,6 +975,7 @@ class Pipeline:
         # found them at the file's start yet (a "next" then waits for it: _person_take)
         self._rig_wrapped = False
         self.loop_restarts = 0
+        self.cut_restarts = 0  # frame sets with a cut in a view's pictures (_note_cut)
         self._fusion_person = 0
         self._fit_person = 0
         # the rig as calibrated, never changed by the frames: a frame of another size gets a
@@ -1437,6 +1461,7 @@ class Pipeline:
                     # configured camera order, whatever order the answers came in
                     views = {n: views[n] for n in self.workers if n in views}
                     self._note_loop(views)
+                    self._note_cut(views)
                     try:  # before the next set's frames go to the cameras: they follow its decision
                         views = self._check_person(views)
                     except Exception as e:  # a stage fault never ends the daemon: the set goes on as it is
@@ -1587,20 +1612,44 @@ class Pipeline:
         # skipped, late, shows it a set later, and that is the same restart)
         if passes and max(passes) > self._loop_pass:
             self._loop_pass = max(passes)
-            self._person_epoch += 1
-            self._rig_wrapped = self._rig_wrapped or self._rig_person is not None
-            self._rig_person, self._rig_views = None, ()
-            # the body moved with the file, not to someone else: a "next" in progress avoids
-            # whoever the start rule follows there (it took the one person of the demo, a metre
-            # from where it was, for another: "switched"), a reacquire compares with nobody
-            if self._person_switch is not None:
-                self._person_switch["avoid"] = None
-            if self._person_reacquire is not None:
-                self._person_reacquire["was"] = None
+            self._body_moved()
             self.loop_restarts += 1
             log.log(logging.INFO if self.loop_restarts == 1 else logging.DEBUG,
                     "the file sources started again (pass %d): tracking restarts there, not a jump of the body "
                     "(every pass from now on, logged at debug)", self._loop_pass + 1)  # fmt: skip
+
+    def _body_moved(self) -> None:
+        """The body is wherever the next frames have it, not where the last ones left it (a
+        looped file's new pass, a cut): the fusion's and the fit's tracking restart there (as
+        for another person: ``_person_epoch``), and the person check chooses afresh."""
+        self._person_epoch += 1
+        self._rig_wrapped = self._rig_wrapped or self._rig_person is not None
+        self._rig_person, self._rig_views = None, ()
+        # the body moved with the file, not to someone else: a "next" in progress avoids
+        # whoever the start rule follows there (it took the one person of the demo, a metre
+        # from where it was, for another: "switched"), a reacquire compares with nobody
+        if self._person_switch is not None:
+            self._person_switch["avoid"] = None
+        if self._person_reacquire is not None:
+            self._person_reacquire["was"] = None
+
+    def _note_cut(self, views: dict[str, _View]) -> None:
+        """A view whose picture changed at once (``_CameraWorker._cut``: an edited video's
+        hard cut, a camera knocked or re-aimed): the body restarts as at a looped file's new
+        pass, once for the set however many of its views show it. Before, a cut between two
+        of the demo's views kept "tracking": the jump gate held the new view's keypoints out
+        for three frames, the filters and the warm-started fit carried the old pose across."""
+        cut = {n: v.cut for n, v in views.items() if v.cut is not None}
+        if not cut:
+            return
+        self._body_moved()
+        self.cut_restarts += 1
+        log.log(logging.WARNING if self.cut_restarts <= 3 else logging.DEBUG,
+                "camera %s: the picture changed at once (similarity %s < filter.cut_min_similarity %g: a cut in "
+                "the video, or the camera was moved): tracking restarts there%s", ", ".join(cut),
+                ", ".join(f"{s:.2f}" for s in cut.values()), self.cfg.filter.cut_min_similarity,
+                "; a calibrated camera that moved needs calibrating again" if any(
+                    n in (self.calibration or {}) for n in cut) else "")
 
     @staticmethod
     def _look_elsewhere(det, assoc, cam, body, v: _View) -> None:
@@ -2365,6 +2414,7 @@ class Pipeline:
             # several people in view: whom the rig follows, the operator's requests (request_person)
             "person": self._person_stats(),
             "loop_restarts": self.loop_restarts,  # looping file sources that started again (_note_loop)
+            "cut_restarts": self.cut_restarts,  # frame sets with a cut in a camera's pictures (_note_cut)
             # 3D keypoints held out of their frame by the jump gate (filter.max_jump_m)
             "jumps": self._jumps,
             # frame sets fused, by number of views in them (of len(cameras))

@@ -16,6 +16,10 @@ state every sink receives with each pose: ``tracking``, ``lost`` (no good
 pose for ``lost_after_s``) and ``reacquired`` (the first good pose after a
 loss; the next one is ``tracking`` again); its :meth:`TrackingState.lost_at` is the one
 rule for "gone long enough that what came before is stale".
+
+:class:`CutDetector` says when a camera's picture changed at once between two frames (a hard
+cut in an edited video, a camera knocked or re-aimed): the body is then wherever the new
+picture has it, and the tracking must restart rather than carry the old pose across.
 """
 
 from __future__ import annotations
@@ -187,3 +191,89 @@ class TrackingState:
     def ratio(self) -> float:
         """Fraction of frames so far with a good pose."""
         return self.good_frames / self.frames if self.frames else 0.0
+
+
+class CutDetector:
+    """A hard cut in one camera's pictures: ``__call__(image) -> bool``, True when this frame's
+    picture is unlike the previous one's (its similarity, :attr:`similarity`, below
+    ``min_similarity``).
+
+    The similarity is the normalised cross-correlation of the two pictures' 32 x 32 grey
+    thumbnails (blurred by :data:`CUT_BLUR`), the best over shifts of up to :data:`CUT_SHIFT` thumbnail pixels (~6 % of the
+    picture: a fast pan is not a cut). It judges the picture, not the keypoints or the fit: on
+    the Pose2Sim demo's single views the lifted body's facing (from its left/right labels, and
+    from the nose ahead of the shoulders) flips by up to 180 degrees between consecutive frames
+    of continuous footage (cam02), so no turn-rate limit on the keypoints can tell a cut from a
+    glitch, while the picture's similarity is >= 0.998 on every frame of the four views and 0.63
+    at a cut from cam01 to cam03 (a gain or offset of the brightness leaves it at 1). A picture
+    with next to no contrast (thumbnail standard deviation under :data:`CUT_MIN_STD` grey levels:
+    a dark or covered lens, a blank frame) is not judged, and the last picture with contrast
+    stays the reference (a cut through black is found at the new picture). Dissolves (a cut
+    spread over frames) are not found."""
+
+    def __init__(self, min_similarity: float = 0.8) -> None:
+        if not 0.0 < min_similarity < 1.0:
+            raise ValueError(f"CutDetector needs 0 < min_similarity < 1, not {min_similarity!r}")
+        self.min_similarity = float(min_similarity)
+        self.similarity: float | None = None  # the last frame's (None: not judged)
+        self.reset()
+
+    def reset(self) -> None:
+        self._ref: np.ndarray | None = None
+
+    def __call__(self, image) -> bool:
+        self.similarity = None
+        t = _thumbnail(image)
+        if t is None:
+            return False
+        ref, self._ref = self._ref, t
+        if ref is None:
+            return False
+        self.similarity = _shifted_ncc(ref, t)
+        return self.similarity < self.min_similarity
+
+
+CUT_THUMB = 32
+CUT_SHIFT = 2
+CUT_MIN_STD = 2.0
+# the thumbnail's blur (sigma, thumbnail pixels): a pan of texture finer than a thumbnail pixel
+# (1.6 % of the picture a frame) kept 0.72 without it, 0.89 with it; the demo's cut 0.51 -> 0.63
+CUT_BLUR = 0.7
+
+
+def _thumbnail(image) -> np.ndarray | None:
+    """(CUT_THUMB, CUT_THUMB) float32 grey thumbnail of a picture, None without one (or
+    without contrast)."""
+    import cv2
+
+    a = np.asarray(image) if image is not None else None
+    if a is None or a.ndim not in (2, 3) or a.shape[0] < 2 or a.shape[1] < 2 or a.size == 0:
+        return None
+    step = max(1, min(a.shape[:2]) // (4 * CUT_THUMB))  # (a sparse grid first: ~0.5 ms for 1080p)
+    a = np.ascontiguousarray(a[::step, ::step])
+    if a.dtype not in (np.uint8, np.uint16, np.float32):
+        a = a.astype(np.float32)
+    t = cv2.resize(a, (CUT_THUMB, CUT_THUMB), interpolation=cv2.INTER_AREA).astype(np.float32)
+    if t.ndim == 3:
+        t = t[..., :3].mean(axis=2)
+    if a.dtype == np.uint16:
+        t = t / 257.0  # grey levels of 0..255
+    if CUT_BLUR > 0:  # (texture finer than a thumbnail pixel: a sub-pixel pan is no cut)
+        t = cv2.GaussianBlur(t, (0, 0), CUT_BLUR)
+    if not np.isfinite(t).all() or float(t.std()) < CUT_MIN_STD:
+        return None
+    return t
+
+
+def _shifted_ncc(a: np.ndarray, b: np.ndarray) -> float:
+    """The normalised cross-correlation of ``a``'s centre with ``b`` shifted by up to
+    CUT_SHIFT pixels each way, the best of the shifts."""
+    s, n = CUT_SHIFT, CUT_THUMB
+    x = a[s : n - s, s : n - s].astype(np.float64)
+    x = x - x.mean()
+    w = np.lib.stride_tricks.sliding_window_view(b.astype(np.float64), x.shape)  # (2s+1, 2s+1, n-2s, n-2s)
+    w = w - w.mean(axis=(2, 3), keepdims=True)
+    num = (w * x).sum(axis=(2, 3))
+    den = np.sqrt((w * w).sum(axis=(2, 3)) * float((x * x).sum()))
+    r = np.where(den > 1e-9, num / np.where(den > 1e-9, den, 1.0), 0.0)
+    return float(r.max())

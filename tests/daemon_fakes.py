@@ -30,13 +30,15 @@ class FakeRig:
     """Shared state of fake cameras: which are unplugged, per-frame meta flags."""
 
     def __init__(self, fps: float = 200.0, n_frames: int | None = None, file_time: bool = False, meta_fn=None,
-                 timeline: dict[str, float] | None = None, size_fn=None):
+                 timeline: dict[str, float] | None = None, size_fn=None, image_fn=None):
         self.fps = fps
         self.n_frames = n_frames
         self.file_time = file_time  # timestamps from the frame index (like a video file)
         self.meta_fn = meta_fn or (lambda cam, seq: {})
         # (camera, seq) -> (w, h) of that frame: a mode switch, one odd-sized frame
         self.size_fn = size_fn or (lambda cam, seq: (W, H))
+        # (camera, seq, (w, h)) -> that frame's picture (H, W, 3) uint8 (default: one grey level)
+        self.image_fn = image_fn or (lambda cam, seq, wh: np.full((wh[1], wh[0], 3), seq % 256, np.uint8))
         self.unplugged: set[str] = set()
         # like files played in real time: each camera on its own timeline that starts
         # this many seconds late, frames paced and carrying meta["pts_ns"]
@@ -86,7 +88,7 @@ class FakeCamera:
             if delay > 0:
                 time.sleep(min(delay, timeout))
             w, h = self.rig.size_fn(self.name, self.seq)
-            f = Frame(self.name, np.full((h, w, 3), self.seq % 256, np.uint8), self._t0 + pts, seq=self.seq,
+            f = Frame(self.name, self.rig.image_fn(self.name, self.seq, (w, h)), self._t0 + pts, seq=self.seq,
                       camera_model=self._model((w, h)), meta={"pts_ns": pts, **self.rig.meta_fn(self.name, self.seq)})
             self.seq += 1
             return f
@@ -104,7 +106,7 @@ class FakeCamera:
                 self.seq = int((time.monotonic_ns() - self.rig.t0_ns) / period)
                 ts = self.rig.t0_ns + int(self.seq * period)
         w, h = self.rig.size_fn(self.name, self.seq)
-        img = np.full((h, w, 3), self.seq % 256, np.uint8)
+        img = self.rig.image_fn(self.name, self.seq, (w, h))
         f = Frame(self.name, img, ts, seq=self.seq, camera_model=self._model((w, h)),
                   meta=self.rig.meta_fn(self.name, self.seq))
         self.seq += 1
