@@ -176,6 +176,8 @@ COUNTERS: dict[str, tuple[str, list[str]]] = {
     "mocapd_poses_published": ("poses handed to the sinks", []),
     "mocapd_swaps": ("left/right label swaps of one view undone before triangulation", ["camera", "group"]),
     "mocapd_jumps": ("3D keypoints held out of a frame: they jumped farther than a body part can move", []),
+    "mocapd_cuts": ("frames whose picture changed at once (a cut in the video, the camera moved): the tracking "
+                    "restarted there (filter.cut_min_similarity)", ["camera"]),
     "mocapd_other_person": ("frame sets a camera's view was left out of the fusion: it followed another person "
                             "than the rig's (several people in view)", ["camera"]),
     "mocapd_views_aligned": ("frame sets a camera's view was interpolated to the set's time in (its frame came "
@@ -196,6 +198,7 @@ def counter_values(s: dict) -> dict[str, dict[tuple, float]]:
         out["mocapd_camera_frames"][(cam,)] = c.get("frames", 0)
         out["mocapd_person_detections"][(cam,)] = c.get("person_detections", 0)
         out["mocapd_person_losses"][(cam,)] = c.get("person_losses", 0)
+        out["mocapd_cuts"][(cam,)] = c.get("cuts", 0)
     for n, v in s.get("set_views", {}).items():
         out["mocapd_sets_fused"][(str(n),)] = v
     out["mocapd_poses_published"][()] = s.get("published", 0)
@@ -398,6 +401,9 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     jumps = sum(v for _, v in m.get("mocapd_jumps_total", []))
     if jumps:
         lines.append(f"jumps held out: {int(jumps)} keypoints")
+    cuts = {lb["camera"]: v for lb, v in m.get("mocapd_cuts_total", []) if v}
+    if cuts:
+        lines.append("cuts (tracking restarted): " + ", ".join(f"{c} {int(v)}" for c, v in sorted(cuts.items())))
     other = {lb["camera"]: v for lb, v in m.get("mocapd_other_person_total", []) if v}
     if other:
         lines.append("other person (sets left out): " + ", ".join(f"{c} {int(v)}" for c, v in sorted(other.items())))

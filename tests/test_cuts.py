@@ -185,3 +185,14 @@ def test_a_cut_to_a_view_from_behind_is_fitted_cold_and_a_fast_spin_is_tracked(t
     assert _root_err_deg(poses[20], poses[30]) < 5.0, _root_err_deg(poses[20], poses[30])
     poses, st = _streaming_run(toy, lambda s: 12.0 * s, None)
     assert {p.tracking for p in poses} == {"tracking"} and st["cut_restarts"] == 0
+
+
+def test_cuts_are_a_metric_and_a_line_of_mocapd_status():
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    m = PipelineMetrics(lambda: {"cameras": {"cam0": {"up": True, "cuts": 2}, "cam1": {"up": True, "cuts": 0}}})
+    parsed = parse_exposition(generate_latest(m.registry).decode())
+    assert {lb["camera"]: v for lb, v in parsed["mocapd_cuts_total"]} == {"cam0": 2.0, "cam1": 0.0}
+    assert "cuts (tracking restarted): cam0 2" in format_status(parsed).splitlines()
