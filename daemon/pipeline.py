@@ -478,6 +478,7 @@ class _CameraWorker:
         mcut = pipe.cfg.filter.cut_min_similarity
         self._cuts = CutDetector(mcut) if mcut > 0 else None
         self.cuts = 0  # frames that were a cut
+        self._cut_pass = None  # the loop pass of the last frame checked (looping file sources)
         # why this camera's source gave up for good (a file that cannot be opened or decoded)
         self.error: str | None = None
         self.read_fault: str | None = None  # why a file's read failed mid-run, ending it
@@ -811,6 +812,11 @@ class _CameraWorker:
         forgets the region it followed: the person is wherever the new picture has them."""
         if self._cuts is None:
             return None
+        # a looping file's new pass is a restart of its own (Pipeline._note_loop), not also a cut
+        loop = (f.meta or {}).get("loop_pass")
+        if loop != self._cut_pass:
+            self._cut_pass = loop
+            self._cuts.reset()
         try:
             if not self._cuts(f.image_bgr):
                 return None

@@ -196,3 +196,19 @@ def test_cuts_are_a_metric_and_a_line_of_mocapd_status():
     parsed = parse_exposition(generate_latest(m.registry).decode())
     assert {lb["camera"]: v for lb, v in parsed["mocapd_cuts_total"]} == {"cam0": 2.0, "cam1": 0.0}
     assert "cuts (tracking restarted): cam0 2" in format_status(parsed).splitlines()
+
+
+def test_a_looped_files_wrap_is_its_own_restart_not_a_cut():
+    """A looping file source's new pass is a picture change too (its last frame, then its
+    first): it restarts once as a loop (loop_restarts), not also as a cut with a warning."""
+    a, b = scene(1, 64, 48), scene(2, 64, 48)
+    rig = FakeRig(fps=60, n_frames=30, file_time=True, meta_fn=lambda cam, seq: {"loop_pass": int(seq >= 15)},
+                  image_fn=lambda cam, seq, wh: a if seq < 15 else b)
+    fitter = FakeFitter()
+    pipe = Pipeline(config(1), make_components(rig, [FakeSink(queue_len=100)], fitter), lossless=True)
+    pipe.start()
+    assert pipe.wait_done(5)
+    pipe.stop(2)
+    st = pipe.stats()
+    assert st["loop_restarts"] == 1 and st["cut_restarts"] == 0 and st["cameras"]["cam0"]["cuts"] == 0
+    assert fitter.resets == 1
