@@ -474,7 +474,7 @@ class _CameraWorker:
         self.reanchors = 0  # times this camera's clock was followed back (or past a bad stamp)
         self._episodes = 0
         self.detector = None
-        # a hard cut in this camera's pictures (filter.cut_min_similarity): the perception thread's
+        # a hard cut in this camera's pictures (filter.cut_min_similarity), checked in its perception thread
         mcut = pipe.cfg.filter.cut_min_similarity
         self._cuts = CutDetector(mcut) if mcut > 0 else None
         self.cuts = 0  # frames that were a cut
