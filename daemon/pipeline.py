@@ -474,9 +474,9 @@ class _CameraWorker:
         self.reanchors = 0  # times this camera's clock was followed back (or past a bad stamp)
         self._episodes = 0
         self.detector = None
-        # a hard cut in this camera's pictures (filter.cut_min_similarity), checked in its perception thread
-        mcut = pipe.cfg.filter.cut_min_similarity
-        self._cuts = CutDetector(mcut) if mcut > 0 else None
+        # a hard cut in this camera's pictures (filter.cut_min_similarity), checked in its perception
+        # thread (the check made at its first frame; False: off)
+        self._cuts: CutDetector | bool | None = None
         self.cuts = 0  # frames that were a cut
         self._cut_pass = None  # the loop pass of the last frame checked (looping file sources)
         # why this camera's source gave up for good (a file that cannot be opened or decoded)
@@ -811,6 +811,9 @@ class _CameraWorker:
         """The frame's picture similarity when it is a cut (else None); the detector then
         forgets the region it followed: the person is wherever the new picture has them."""
         if self._cuts is None:
+            mcut = self.pipe.cfg.filter.cut_min_similarity
+            self._cuts = CutDetector(mcut) if mcut > 0 else False
+        if self._cuts is False:
             return None
         # a looping file's new pass is a restart of its own (Pipeline._note_loop), not also a cut
         loop = (f.meta or {}).get("loop_pass")
