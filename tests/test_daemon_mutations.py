@@ -1073,7 +1073,7 @@ def test_a_cameras_stats_say_why_it_is_down():
     from mocapd.daemon.pipeline import _CameraWorker
 
     w = _CameraWorker.__new__(_CameraWorker)
-    w.failures = w.reconnects = w.frames = w.out_of_order = w.reanchors = w.uncalibrated = 0
+    w.failures = w.reconnects = w.frames = w.out_of_order = w.reanchors = w.uncalibrated = w.cuts = 0
     w.up, w.ended, w.error, w.read_fault, w.fault, w.name = False, False, None, None, "read failed: gone", "cam0"
     w.pipe = SimpleNamespace(_sync_box=SimpleNamespace(drops={}))
     w.detector = None
@@ -1092,7 +1092,7 @@ def test_a_cameras_stats_count_its_person_detectors_runs_and_losses():
     from mocapd.daemon.pipeline import _CameraWorker
 
     w = _CameraWorker.__new__(_CameraWorker)
-    w.failures = w.reconnects = w.frames = w.out_of_order = w.reanchors = w.uncalibrated = 0
+    w.failures = w.reconnects = w.frames = w.out_of_order = w.reanchors = w.uncalibrated = w.cuts = 0
     w.up, w.ended, w.error, w.name, w.src = True, False, None, "cam01", None
     w.pipe = SimpleNamespace(_sync_box=SimpleNamespace(drops={}))
     w.detector = SimpleNamespace(detections=5, losses=2)
