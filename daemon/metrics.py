@@ -177,7 +177,8 @@ COUNTERS: dict[str, tuple[str, list[str]]] = {
     "mocapd_swaps": ("left/right label swaps of one view undone before triangulation", ["camera", "group"]),
     "mocapd_jumps": ("3D keypoints held out of a frame: they jumped farther than a body part can move", []),
     "mocapd_cuts": ("frames whose picture changed at once (a cut in the video, the camera moved): the tracking "
-                    "restarted there (filter.cut_min_similarity)", ["camera"]),
+                    "restarted there unless another calibrated view was continuous (filter.cut_min_similarity)",
+                    ["camera"]),
     "mocapd_other_person": ("frame sets a camera's view was left out of the fusion: it followed another person "
                             "than the rig's (several people in view)", ["camera"]),
     "mocapd_views_aligned": ("frame sets a camera's view was interpolated to the set's time in (its frame came "
@@ -403,7 +404,7 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
         lines.append(f"jumps held out: {int(jumps)} keypoints")
     cuts = {lb["camera"]: v for lb, v in m.get("mocapd_cuts_total", []) if v}
     if cuts:
-        lines.append("cuts (tracking restarted): " + ", ".join(f"{c} {int(v)}" for c, v in sorted(cuts.items())))
+        lines.append("picture cuts: " + ", ".join(f"{c} {int(v)}" for c, v in sorted(cuts.items())))
     other = {lb["camera"]: v for lb, v in m.get("mocapd_other_person_total", []) if v}
     if other:
         lines.append("other person (sets left out): " + ", ".join(f"{c} {int(v)}" for c, v in sorted(other.items())))

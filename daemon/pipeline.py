@@ -984,7 +984,8 @@ class Pipeline:
         # found them at the file's start yet (a "next" then waits for it: _person_take)
         self._rig_wrapped = False
         self.loop_restarts = 0
-        self.cut_restarts = 0  # frame sets with a cut in a view's pictures (_note_cut)
+        self.cut_restarts = 0  # frame sets with a cut in a view's pictures that restarted the body (_note_cut)
+        self._cut_notes = 0  # frame sets with a cut in a view's pictures (its warnings: the first three)
         self._fusion_person = 0
         self._fit_person = 0
         # the rig as calibrated, never changed by the frames: a frame of another size gets a
@@ -1647,18 +1648,27 @@ class Pipeline:
         hard cut, a camera knocked or re-aimed): the body restarts as at a looped file's new
         pass, once for the set however many of its views show it. Before, a cut between two
         of the demo's views kept "tracking": the jump gate held the new view's keypoints out
-        for three frames, the filters and the warm-started fit carried the old pose across."""
+        for three frames, the filters and the warm-started fit carried the old pose across.
+
+        In a calibrated rig where other calibrated views of the set show no cut, the body did
+        not move: one camera's picture did (knocked, re-aimed, or someone right in front of
+        it), so the tracking goes on from the continuous views and only the warning is given."""
         cut = {n: v.cut for n, v in views.items() if v.cut is not None}
         if not cut:
             return
-        self._body_moved()
-        self.cut_restarts += 1
-        log.log(logging.WARNING if self.cut_restarts <= 3 else logging.DEBUG,
+        calib = self.calibration or {}
+        steady = [n for n in views if n not in cut and n in calib] if self.multiview else []
+        self._cut_notes += 1
+        if not steady:
+            self._body_moved()
+            self.cut_restarts += 1
+        log.log(logging.WARNING if self._cut_notes <= 3 else logging.DEBUG,
                 "camera %s: the picture changed at once (similarity %s < filter.cut_min_similarity %g: a cut in "
-                "the video, or the camera was moved): tracking restarts there%s", ", ".join(cut),
+                "the video, or the camera was moved): %s%s", ", ".join(cut),
                 ", ".join(f"{s:.2f}" for s in cut.values()), self.cfg.filter.cut_min_similarity,
-                "; a calibrated camera that moved needs calibrating again" if any(
-                    n in (self.calibration or {}) for n in cut) else "")
+                f"cameras {', '.join(steady)} are continuous, tracking goes on" if steady else
+                "tracking restarts there",
+                "; a calibrated camera that moved needs calibrating again" if any(n in calib for n in cut) else "")
 
     @staticmethod
     def _look_elsewhere(det, assoc, cam, body, v: _View) -> None:

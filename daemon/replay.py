@@ -796,7 +796,7 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         rows.append(("jumps held out", f"{run.stats['jumps']} keypoint(s)"))
     cuts = {cam: c.get("cuts", 0) for cam, c in sorted(run.stats.get("cameras", {}).items()) if c.get("cuts")}
     if cuts:  # (filter.cut_min_similarity: an edited video, a camera moved)
-        rows.append(("cuts (tracking restarted)", ", ".join(f"{cam} {n}" for cam, n in cuts.items())))
+        rows.append(("picture cuts", ", ".join(f"{cam} {n}" for cam, n in cuts.items())))
     other = {cam: n for cam, n in sorted(run.stats.get("other_person", {}).items()) if n}
     if other:  # views on someone else than the rig's person, left out of those sets
         rows.append(("other person", ", ".join(f"{cam} {n} set(s)" for cam, n in other.items())

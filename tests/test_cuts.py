@@ -11,7 +11,7 @@ import pytest
 from mocapd.fitting.filters import CutDetector
 
 sys.path.insert(0, str(Path(__file__).parent))
-from daemon_fakes import FakeFitter, FakeRig, FakeSink, config, make_components  # noqa: E402
+from daemon_fakes import FakeFitter, FakeRig, FakeSink, calibration_for, config, make_components  # noqa: E402
 
 from mocapd.daemon.pipeline import Pipeline  # noqa: E402
 from mocapd.fitting.types import Keypoints3D  # noqa: E402
@@ -131,6 +131,42 @@ def test_a_cut_restarts_the_fit_and_the_pose_is_reacquired():
     assert set(states) == {"tracking"} and resets == 0 and st["cut_restarts"] == 0
 
 
+
+def test_a_cut_in_one_view_of_a_calibrated_rig_leaves_the_tracking_to_the_others(caplog):
+    """Two calibrated cameras, cam1's picture changes at frame 15 (knocked, or someone right in
+    front of it): cam0 is continuous, the body did not move, so nothing restarts (a restart of
+    the rig for one camera's picture would reset the filters and the fit of a body the other
+    view still follows); the warning names the camera and says it needs calibrating again.
+    Both cut at once (an edited multi-view take): one restart."""
+    a, b = scene(1, 64, 48), scene(2, 64, 48)
+
+    def run(cut_cams):
+        rig = FakeRig(fps=60, n_frames=30, file_time=True,
+                      image_fn=lambda cam, seq, wh: b if cam in cut_cams and seq >= 15 else a)
+        fitter = FakeFitter()
+        comp = make_components(rig, [FakeSink(queue_len=100)], fitter, calibration_for(["cam0", "cam1"]))
+        pipe = Pipeline(config(2, calibrated=True), comp, lossless=True)
+        states = {}
+        pipe.on_result = lambda r: states.__setitem__(r.seq, r.tracking)
+        pipe.start()
+        try:
+            assert pipe.wait_done(20)
+        finally:
+            pipe.stop(3)
+        return [states[k] for k in sorted(states)], fitter.resets, pipe.stats()
+
+    with caplog.at_level("WARNING", logger="mocapd.daemon.pipeline"):
+        states, resets, st = run({"cam1"})
+    assert len(states) == 30 and set(states) == {"tracking"}, states
+    assert resets == 0 and st["cut_restarts"] == 0 and st["cameras"]["cam1"]["cuts"] == 1
+    assert "camera cam1: the picture changed at once" in caplog.text
+    assert "cameras cam0 are continuous, tracking goes on" in caplog.text
+    assert "needs calibrating again" in caplog.text
+    states, resets, st = run({"cam0", "cam1"})
+    assert states[15] == "reacquired" and states.count("reacquired") == 1, states
+    assert resets == 1 and st["cut_restarts"] == 1
+
+
 def _yaw(deg: float) -> np.ndarray:
     t = np.radians(deg)
     return np.array([[np.cos(t), 0.0, np.sin(t)], [0.0, 1.0, 0.0], [-np.sin(t), 0.0, np.cos(t)]])
@@ -195,7 +231,7 @@ def test_cuts_are_a_metric_and_a_line_of_mocapd_status():
     m = PipelineMetrics(lambda: {"cameras": {"cam0": {"up": True, "cuts": 2}, "cam1": {"up": True, "cuts": 0}}})
     parsed = parse_exposition(generate_latest(m.registry).decode())
     assert {lb["camera"]: v for lb, v in parsed["mocapd_cuts_total"]} == {"cam0": 2.0, "cam1": 0.0}
-    assert "cuts (tracking restarted): cam0 2" in format_status(parsed).splitlines()
+    assert "picture cuts: cam0 2" in format_status(parsed).splitlines()
 
 
 def test_a_looped_files_wrap_is_its_own_restart_not_a_cut():
