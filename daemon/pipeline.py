@@ -119,7 +119,7 @@ class Components:
     build_sinks: Callable[..., list]  # (list[OutputConfig], config_dir) -> list[Sink]
     make_fanout: Callable[..., Any]  # (list[Sink]) -> SinkFanout
     make_grouper: Callable[..., Any] | None = None  # (names, tolerance_ms, max_wait_ms) -> FrameGrouper
-    make_recorder: Callable[..., Any] | None = None  # (path, RecordingConfig) -> McapRecorder
+    make_recorder: Callable[..., Any] | None = None  # (path, RecordingConfig, start_ns=...) -> McapRecorder
     load_calibration: Callable[..., dict] | None = None  # (path) -> {name: CameraModel}
     correct_swaps: Callable[..., tuple] | None = None  # (cams, uv, conf, groups, prior=) -> (uv, conf, swapped (C, G))
     # a set's only calibrated view placed by the last triangulated set (calibration.triangulate.one_view):
@@ -607,6 +607,9 @@ class _CameraWorker:
                     continue
                 self.fault = None
                 due_ns = None
+                if not p.data_time and "pts_ns" in f.meta and p._file_epoch_ns is None:
+                    # a file camera played live: its timeline's epoch, the live recording's start
+                    p._file_epoch_ns = int(f.timestamp_ns) - int(f.meta["pts_ns"])
                 if p.data_time and "pts_ns" in f.meta:
                     # replay: the file's own time, identical on every run; the source's own stamp
                     # is when the frame was due on this host's monotonic clock (the file timeline's
@@ -888,6 +891,8 @@ class Pipeline:
         self._last_result_mono = 0.0  # when the latest frame set came through the fit stage
         self.recording_failed: str | None = None  # why the daemon's recording could not start
         self._recorder: _RecorderThread | None = None
+        self._recording_began_ns = 0  # (_live_recording_start)
+        self._file_epoch_ns: int | None = None  # a file camera's timeline epoch (its first frame's)
         self._fanout = None
         self._sinks: list = []
         self._started = False
@@ -1221,12 +1226,32 @@ class Pipeline:
         # a replay's frames carry the file's own time, from the rig's time 0: that is the
         # recording's start (the first message written was another camera's later frame as
         # often as not, and an earlier camera's frames then replayed before the start)
-        start = {"start_ns": 0} if self.data_time else {}
+        if self.data_time:
+            start = {"start_ns": 0}
+        else:  # live: the rig's time 0 (_live_recording_start)
+            shift_ms = min([0.0, *(c.time_offset_ms for c in self.cfg.cameras)])
+            self._recording_began_ns = time.monotonic_ns() + int(round(shift_ms * 1e6))
+            start = {"start_ns": self._live_recording_start}
         self._recorder = _RecorderThread(self.comp.make_recorder(path, self.cfg.recording, **start), self.lossless)
         self.recording_file = path
         if self.calibration:
             self._recorder.put("write_calibration", dict(self.calibration))
         log.info("recording to %s", path)
+
+    def _live_recording_start(self) -> int:
+        """The daemon's recording's start, asked for before its first message: the rig's time 0,
+        as a replay's and ``mocapd record``'s are. Of file cameras (their frames on one file
+        timeline, ``time = epoch + pts``) the timeline's epoch; else when the recording began,
+        before any camera opened (a live camera's frames are stamped at capture, after that),
+        moved back by the most negative ``time_offset_ms`` (a camera whose stamps are moved
+        back). It was the first message written: of several cameras whichever thread came first,
+        and another camera's earlier frames then replayed before 0."""
+        began = self._recording_began_ns
+        epoch = self._file_epoch_ns
+        if epoch is None:
+            return began
+        live = any(c.kind in ("v4l2", "oak") for c in self.cfg.cameras)  # (a rig of both: the earlier)
+        return min(epoch, began) if live else epoch
 
     # -- bookkeeping ------------------------------------------------------
     def _frame_arrived(self) -> None:

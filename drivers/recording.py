@@ -28,8 +28,9 @@ the capture times: host ``time.monotonic_ns()`` for live cameras, the file's
 own time for a replay (``mocapd replay --out-recording``). The ``mocapd``
 metadata record is written just before the first message and holds the start
 on the messages' clock (``start_monotonic_ns``: the writer's ``start_ns``, else
-the first message's time; a replay's recording is given 0, the rig's time 0, and
-``mocapd record`` of file cameras their timeline's epoch; ``clock`` says ``monotonic`` when that is within 5 s
+the first message's time; a replay's recording is given 0, the rig's time 0,
+``mocapd record`` of file cameras their timeline's epoch, and the daemon's the rig's time 0 as it
+knows it at the first message, ``Pipeline._live_recording_start``; ``clock`` says ``monotonic`` when that is within 5 s
 of this host's monotonic clock, else ``file``) and the wall-clock time
 (``start_unix_ns``) for tools that want dates. A calibration written without a
 time gets the recording's time: the first message's (it is still written
@@ -63,7 +64,7 @@ import time
 import warnings
 import weakref
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -314,7 +315,9 @@ class McapRecorder:
 
     ``path``: the .mcap file (folders are created). ``cfg``: jpeg quality,
     chunk caps, whether frames are recorded. ``start_ns``: the recording's start
-    on its messages' clock, when the writer knows it; else the first message's
+    on its messages' clock, when the writer knows it, or a callable asked for it just before
+    the first message is written (the daemon's: a file timeline's epoch is known only at the
+    first frame; it may return None); else the first message's
     time (``start_monotonic_ns`` is None until then). Raises RecordingError when
     the file cannot be written. Use as a context manager or call :meth:`close`.
     """
@@ -323,7 +326,8 @@ class McapRecorder:
     LIVE_CLOCK_NS = 5_000_000_000
 
     def __init__(self, path: str | Path, cfg: RecordingConfig | None = None, *,
-                 metadata: dict[str, str] | None = None, start_ns: int | None = None):
+                 metadata: dict[str, str] | None = None,
+                 start_ns: int | Callable[[], int | None] | None = None):
         from mcap.writer import CompressionType, Writer
 
         from mocapd.daemon.config import RecordingConfig
@@ -345,7 +349,8 @@ class McapRecorder:
             except OSError:
                 pass
             raise RecordingError(f"cannot create recording {self.path}: {e}") from e
-        self.start_monotonic_ns: int | None = None if start_ns is None else int(start_ns)
+        self._start_fn = start_ns if callable(start_ns) else None
+        self.start_monotonic_ns: int | None = None if start_ns is None or callable(start_ns) else int(start_ns)
         self._extra_meta = dict(metadata or {})
         self._meta_written = False
         self._clamped = 0  # messages before time 0, recorded at 0 (_add_locked)
@@ -383,6 +388,9 @@ class McapRecorder:
         the messages' clock (the writer's ``start_ns``, else ``first_ns``)."""
         if self._meta_written:
             return
+        if self.start_monotonic_ns is None and self._start_fn is not None:
+            start = self._start_fn()
+            self.start_monotonic_ns = None if start is None else int(start)
         if self.start_monotonic_ns is None:
             self.start_monotonic_ns = int(first_ns)
         live = abs(self.start_monotonic_ns - time.monotonic_ns()) < self.LIVE_CLOCK_NS

@@ -856,7 +856,7 @@ def test_a_recording_that_cannot_start_leaves_capture_and_outputs_running(tmp_pa
     ended), its outputs and motors with it. The daemon's recording is one output among others:
     it is reported (log, STATUS=) and the rest runs; an explicit recording (`mocapd record`,
     replay's --out-recording) still fails its command."""
-    def full(path, cfg):
+    def full(path, cfg, **kw):
         raise OSError(28, "No space left on device")
 
     sink = FakeSink(queue_len=10000)
@@ -874,6 +874,96 @@ def test_a_recording_that_cannot_start_leaves_capture_and_outputs_running(tmp_pa
     explicit.recording_path = tmp_path / "take.mcap"
     with pytest.raises(OSError):
         explicit.start()
+
+
+def test_a_live_recording_starts_before_every_cameras_first_frame_whichever_writes_first(tmp_path):
+    """The daemon's recording took its start from the first message written: of several
+    cameras, whichever thread came first. A camera whose frames are stamped earlier than they
+    arrive (a slower pipeline: ``time_offset_ms`` -200 here) wrote its first frame after the
+    other's though it was stamped before it, so it replayed before 0 (and a replay's recording
+    put its frames at 0 with a warning). The live start is the rig's time 0, as replay's and ``mocapd
+    record``'s are: when the recording began (before any camera opened), moved back by the most
+    negative ``time_offset_ms``, so every camera's frames lie after it at their own times."""
+    from mocapd.drivers.recording import McapRecorder, read_recording
+    from tests.daemon_fakes import StampRig
+
+    made = []
+
+    def recorder(path, cfg, **kw):
+        made.append(McapRecorder(path, cfg, **kw))
+        return made[-1]
+
+    rig = StampRig(lambda cam, seq, ts: ts - 200_000_000 if cam == "cam1" else ts, fps=50)
+    open_camera = rig.open_camera
+
+    def opened(cfg, model=None):
+        cam = open_camera(cfg, model)
+        if cfg.name == "cam1":  # its first frame comes after cam0's was written
+            read = cam.read
+
+            def late(timeout):
+                wait_until(lambda: made and made[0].counts, 2)
+                return read(timeout)
+
+            cam.read = late
+        return cam
+
+    comp = make_components(rig, [FakeSink(queue_len=1000)], recorder=recorder)
+    comp = dataclasses.replace(comp, open_camera=opened)
+    cfg = config(2, tmp=tmp_path, recording={"enabled": True, "dir": str(tmp_path / "rec")})
+    cfg.cameras[1] = cfg.cameras[1].model_copy(update={"time_offset_ms": -200.0})
+    pipe = Pipeline(cfg, comp)
+    pipe.start()
+    try:
+        assert wait_until(lambda: made and all(made[0].counts[f"/cam{i}/image"] > 5 for i in range(2)), 5)
+    finally:
+        pipe.stop(3)
+    rec = read_recording(made[0].path)
+    assert rec.complete
+    firsts = {c: fs[0].timestamp_ns for c, fs in rec.frames.items()}
+    # (a replay plays each frame at its time - the start: cam1's first had been at -200 ms)
+    assert rec.start_ns <= min(firsts.values()), (rec.start_ns, firsts)
+    assert firsts["cam1"] < firsts["cam0"]  # (the case: cam1's first frame lies before cam0's)
+
+
+def test_a_live_recording_of_file_cameras_starts_at_their_timelines_epoch(tmp_path):
+    """``mocapd run`` with video cameras: their frames lie on one file timeline from its epoch
+    (frame time = epoch + file time + ``time_offset_ms``), the rig's time 0 there, as
+    ``mocapd record`` of files takes it. The recording started at the first message instead:
+    both videos 5 ms on replayed at 0, not at their 5 ms."""
+    import cv2
+
+    from mocapd.drivers.cameras import open_camera
+    from mocapd.drivers.recording import McapRecorder, read_recording
+
+    cams = []
+    for n in ("cam0", "cam1"):
+        p = tmp_path / f"{n}.avi"
+        w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (64, 48))
+        for i in range(6):
+            w.write(np.full((48, 64, 3), 10 * i, np.uint8))
+        w.release()
+        cams.append({"name": n, "kind": "video", "path": str(p), "time_offset_ms": 5.0})
+    made = []
+
+    def recorder(path, cfg, **kw):
+        made.append(McapRecorder(path, cfg, **kw))
+        return made[-1]
+
+    comp = dataclasses.replace(make_components(FakeRig(), [FakeSink(queue_len=1000)], recorder=recorder),
+                               open_camera=open_camera)
+    cfg = config(2, tmp=tmp_path, recording={"enabled": True, "dir": str(tmp_path / "rec")})
+    cfg = cfg.model_copy(update={"cameras": [cfg.cameras[0].model_copy(update=c) for c in cams]})
+    pipe = Pipeline(cfg, comp)
+    pipe.start()
+    try:
+        assert wait_until(lambda: made and all(made[0].counts[f"/cam{i}/image"] == 6 for i in range(2)), 10)
+    finally:
+        pipe.stop(3)
+    rec = read_recording(made[0].path)
+    assert rec.complete
+    firsts = {c: fs[0].timestamp_ns - rec.start_ns for c, fs in rec.frames.items()}
+    assert firsts == {"cam0": 5_000_000, "cam1": 5_000_000}, firsts
 
 
 def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
