@@ -70,6 +70,44 @@ def test_vmc_time_steps_with_the_poses_after_long_uptime():
     np.testing.assert_allclose(np.diff(ts), 1 / 60, atol=1e-6)
 
 
+def _vmc_times(poses_ns):
+    from pythonosc.osc_bundle import OscBundle
+
+    sent = []
+
+    class Sock:
+        family = socket.AF_INET
+
+        def sendto(self, data, addr):
+            sent.append(data)
+
+        def close(self):
+            pass
+
+    (s,) = build_sinks([OutputConfig(kind="vmc")])
+    s.sock = Sock()
+    for t in poses_ns:
+        s._handle(make_pose(t_ns=t))
+    return np.array([OscBundle(d).content(0).params[0] for d in sent])
+
+
+def test_vmc_time_goes_on_across_a_clock_that_steps_back():
+    """A camera restart or a clock reset puts the poses' capture times back (here from 100 s to
+    2 s): /VMC/Ext/T stepped back with them, and VMC receivers take it for a monotonic clock
+    (an interpolating receiver held the avatar or blended toward stale frames). It goes on
+    from where it was, one pose interval on, and steps with the poses from there; a clock
+    that jumps ahead is followed."""
+    p = 16_666_667
+    before = [100 * 10**9 + k * p for k in range(5)]
+    after = [2 * 10**9 + k * p for k in range(5)]
+    ahead = [after[-1] + 10**9 + k * p for k in range(3)]
+    ts = _vmc_times(before + after + ahead)
+    assert (np.diff(ts) > 0).all(), ts
+    np.testing.assert_allclose(np.diff(ts[:10]), 1 / 60, atol=1e-6)  # (across the step too)
+    np.testing.assert_allclose(ts[10] - ts[9], 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.diff(ts[10:]), 1 / 60, atol=1e-6)
+
+
 def test_vmc_default_target():
     (s,) = build_sinks([OutputConfig(kind="vmc")])
     assert s.addr == ("127.0.0.1", 39539)

@@ -4,7 +4,9 @@ One OSC bundle per pose, in this order (as SlimeVR and other senders do):
 
 - ``/VMC/Ext/T ,f`` time in seconds: the pose's capture time since the sink's first pose
   (a float32 of the monotonic clock, seconds since boot, would step by 15.6 or 23.4 ms
-  at 60 fps after a day's uptime, and by 0 or 62.5 ms after 12 days);
+  at 60 fps after a day's uptime, and by 0 or 62.5 ms after 12 days); monotonic: where
+  the poses' clock steps back (a camera restarted) it goes on one pose interval (at most
+  ``MAX_T_STEP_NS``) after the last one sent;
 - ``/VMC/Ext/OK ,iiii`` loaded=1, calibration state=3 (done), calibration
   mode=0 (normal), tracking (1 = tracking, 0 = lost) — the v2.7 form; older
   receivers read the first int only;
@@ -41,6 +43,8 @@ from mocapd.fitting import rotations as rot
 log = logging.getLogger(__name__)
 DEFAULT_PORT = 39539
 RESOLVE_EVERY_S = 30.0  # a host name is looked up again this often (its address may change)
+#: the most /VMC/Ext/T moves on across a step back of the poses' clock (one pose interval, at most this)
+MAX_T_STEP_NS = 100_000_000
 
 # SMPL joint index -> Unity HumanBodyBones name
 SMPL_TO_UNITY = {
@@ -113,6 +117,8 @@ class VmcSink(EventSink):
         self.skipped_nonfinite = 0
         self.bytes_sent = 0
         self._t0_ns: int | None = None  # /VMC/Ext/T counts from the first pose sent
+        self._last_ns = 0  # the latest pose time sent
+        self._step_ns = 0  # the latest interval between poses sent (where T goes on after a step back)
         self.send_errors = 0  # bundles the network refused (no route: the Wi-Fi is down, ...)
         self._failing: str | None = None  # the refusal being reported (logged once, not per pose)
         self._unsent = 0  # bundles refused since the last one that went out
@@ -169,9 +175,21 @@ class VmcSink(EventSink):
         if not np.isfinite(f32).all():  # OSC floats are 32-bit: a value beyond their range is
             self.skipped_nonfinite += 1  # no bone either (pythonosc raised OverflowError on it)
             return
+        ts = int(pose.timestamp_ns)
         if self._t0_ns is None:
-            self._t0_ns = int(pose.timestamp_ns)
-        data = build_bundle(pose, (int(pose.timestamp_ns) - self._t0_ns) * 1e-9, bones)
+            self._t0_ns = ts
+        elif ts < self._last_ns:
+            # the poses' clock went back (a camera restarted, a clock reset): receivers take
+            # /VMC/Ext/T for a monotonic clock, so it goes on one pose interval after the last
+            step = min(self._step_ns or MAX_T_STEP_NS, MAX_T_STEP_NS)
+            log.info("vmc %s:%d: pose times went back %.3f s (a camera's clock); /VMC/Ext/T goes on "
+                     "from %.3f s", *self.addr, (self._last_ns - ts) * 1e-9,
+                     (self._last_ns - self._t0_ns + step) * 1e-9)
+            self._t0_ns += ts - self._last_ns - step
+        elif ts > self._last_ns:
+            self._step_ns = ts - self._last_ns
+        self._last_ns = ts
+        data = build_bundle(pose, (ts - self._t0_ns) * 1e-9, bones)
         if time.monotonic() - self._resolved_at >= RESOLVE_EVERY_S:
             self._refresh_address()
         try:
