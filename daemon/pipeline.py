@@ -31,6 +31,7 @@ any of them for fakes; :func:`default_components` wires the real ones.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import itertools
@@ -481,6 +482,29 @@ class _CameraWorker:
         self.frame_size: tuple[int, int] | None = None  # (w, h) of the latest frame
         self.uncalibrated = 0  # frames of a calibrated camera whose size the calibration cannot fit
         self._threads: list[threading.Thread] = []
+        # the latest intervals between this camera's frame stamps (all it delivers, before any
+        # is dropped for the fit: frame_period_s)
+        self._intervals: collections.deque = collections.deque(maxlen=120)
+        self._stamp_ns: int | None = None
+
+    def _note_stamp(self, ts: int) -> None:
+        if self._stamp_ns is not None and ts > self._stamp_ns:
+            self._intervals.append(ts - self._stamp_ns)
+        self._stamp_ns = ts
+
+    def frame_period_s(self) -> float | None:
+        """This camera's frame period: its source's own (a file's rate, a recording's), else
+        the median interval of its latest frame stamps (None before two frames)."""
+        nominal = getattr(self.src, "frame_period_s", None)
+        if callable(nominal):
+            try:
+                p = nominal()
+            except Exception:  # noqa: BLE001 - a source that cannot say: measured instead
+                p = None
+            if p:
+                return float(p)
+        d = list(self._intervals)
+        return float(np.median(d)) * 1e-9 if d else None
 
     def prepare(self) -> None:
         """Load this camera's detector (slow: done for every camera before any source starts,
@@ -610,6 +634,7 @@ class _CameraWorker:
                 if not p.data_time and "pts_ns" in f.meta and p._file_epoch_ns is None:
                     # a file camera played live: its timeline's epoch, the live recording's start
                     p._file_epoch_ns = int(f.timestamp_ns) - int(f.meta["pts_ns"])
+                self._note_stamp(int(f.meta["pts_ns"]) if p.data_time and "pts_ns" in f.meta else f.timestamp_ns)
                 if p.data_time and "pts_ns" in f.meta:
                     # replay: the file's own time, identical on every run; the source's own stamp
                     # is when the frame was due on this host's monotonic clock (the file timeline's
@@ -1166,6 +1191,8 @@ class Pipeline:
                 s.lossless = self.lossless
                 if hasattr(s, "body_gender"):  # an AMASS take is of the body model that is fitted
                     s.body_gender = getattr(self._body, "gender", None)
+                if hasattr(s, "frame_period"):  # (an AMASS grid without fps: the cameras' rate)
+                    s.frame_period = self.frame_period_s
             self._fanout = self.comp.make_fanout(self._sinks)
             self._fanout.start()
         if (c.recording.enabled or self.recording_path is not None) and not self.keypoints_only:
@@ -1237,6 +1264,15 @@ class Pipeline:
         if self.calibration:
             self._recorder.put("write_calibration", dict(self.calibration))
         log.info("recording to %s", path)
+
+    def frame_period_s(self) -> float | None:
+        """The rig's frame period in seconds: its slowest camera's (a set waits for every view),
+        each its source's own or the median interval of its frame stamps; None before any
+        camera has one. A file output without ``fps`` takes its grid from it: the poses come
+        slower than the frames while the kernels compile, and their first intervals gave a
+        60 fps video a 15 fps grid."""
+        ps = [p for w in self.workers.values() if (p := w.frame_period_s())]
+        return max(ps) if ps else None
 
     def _live_recording_start(self) -> int:
         """The daemon's recording's start, asked for before its first message: the rig's time 0,

@@ -966,6 +966,24 @@ def test_a_live_recording_of_file_cameras_starts_at_their_timelines_epoch(tmp_pa
     assert firsts == {"cam0": 5_000_000, "cam1": 5_000_000}, firsts
 
 
+def test_a_file_output_is_given_the_cameras_frame_period_not_the_poses():
+    """An AMASS output without ``fps`` took its grid from its first poses, which come slowly
+    while the kernels compile (a 60 fps video came out at 15.2 fps). The pipeline hands such a
+    sink (``frame_period``) the rig's frame period from the cameras' frames: here 50 fps
+    frames while a slow fit publishes a pose in several frames."""
+    sink = FakeSink(queue_len=1000)
+    sink.frame_period = None
+    pipe = Pipeline(config(1), make_components(FakeRig(fps=50), [sink], FakeFitter(delay_s=0.07)))
+    pipe.start()
+    try:
+        assert wait_until(lambda: len(sink.received) > 5, 5)
+        assert sink.frame_period() == pytest.approx(0.02, rel=0.05)
+        got = np.diff([p.timestamp_ns for p in sink.received]) * 1e-9
+        assert np.median(got) > 0.05  # (the poses: one in several frames)
+    finally:
+        pipe.stop(3)
+
+
 def test_a_refused_calibration_is_not_used_through_the_frames_either(caplog):
     """A calibration that does not fit a camera's frames (another aspect: a 270x480 copy of a
     1088x1920 view) is refused ("does not fit its frames"), but the source still carried it on

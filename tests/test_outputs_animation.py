@@ -1018,6 +1018,38 @@ def test_amass_frames_are_on_the_same_uniform_grid_as_bvh(tmp_path):
     assert aw.frames == 47 and aw.written[:2] == (50, 3) and aw.written[2] == pytest.approx(60.0, rel=1e-6)
 
 
+def test_amass_without_fps_takes_the_cameras_frame_rate_not_the_first_poses(tmp_path):
+    """AMASS without ``fps`` took its grid from its first 30 poses, which come slowly while the
+    fitting kernels compile (the pipeline drops the frames it cannot fit): a looped 60 fps video
+    came out at 15.2 fps, every later pose merged four to a frame. The pipeline hands the sink
+    its cameras' frame period (a file's own rate, a live camera's median frame interval), and
+    the grid counts the poses' frame slots with it: 60 fps, every pose after the compile kept.
+    BVH's grid, fixed at its first poses, the same."""
+    from mocapd.drivers.outputs.amass import AmassWriter
+    from mocapd.drivers.outputs.bvh import BvhWriter
+
+    dt = 16_666_667
+    ks = [4 * i for i in range(30)] + [120 + i for i in range(60)]  # 1 pose in 4 frames, then each
+    poses = [make_pose(t_ns=10**9 + k * dt) for k in ks]
+    for period in (None, 1 / 60):
+        w = AmassWriter(tmp_path / f"{period}.npz", frame_period=None if period is None else (lambda p=period: p))
+        bw = BvhWriter(tmp_path / f"{period}.bvh", frame_period=None if period is None else (lambda p=period: p))
+        for p in poses:
+            w.write(p)
+            bw.write(p)
+        w.close()
+        bw.close()
+        z = np.load(tmp_path / f"{period}.npz")
+        rate = float(z["mocap_framerate"])
+        _, frame_time, frames = parse_bvh((tmp_path / f"{period}.bvh").read_text())
+        if period is None:  # (no camera rate known: the first poses' own, as before)
+            assert rate == pytest.approx(15.0, rel=1e-6) and frame_time == pytest.approx(1 / 15, abs=1e-8)
+        else:
+            assert rate == pytest.approx(60.0, rel=1e-6), rate
+            assert len(z["poses"]) == 180 and int((~z["filled"]).sum()) == len(poses)
+            assert frame_time == pytest.approx(1 / 60, abs=1e-8) and len(frames) == 180
+
+
 @pytest.mark.parametrize("fps", [30, 24, 20])
 def test_a_grid_slot_keeps_the_pose_nearest_its_time(fps):
     """fps below the pose rate: each frame is the pose nearest its slot's time (the first

@@ -191,6 +191,11 @@ class _TimelineSource(CameraSource):
     def _frame_period_ns(self) -> int:
         return int(round(1e9 / self.cfg.fps))
 
+    def frame_period_s(self) -> float:
+        """The source's own frame period (a video's rate, a recording's, else ``fps``): what the
+        pipeline gives a file output without ``fps`` as the frames' rate."""
+        return self._frame_period_ns() * 1e-9
+
     def _waiting_on_schedule(self) -> bool:
         return self._pending is not None and bool(self.cfg.realtime)
 

@@ -3,7 +3,8 @@
 Keys: ``poses`` (T, 72) local axis-angle (SMPL order, radians), ``trans``
 (T, 3) metres, ``betas`` (B,) (the body model's B, 10 for the open body and SMPL; the median over the sequence: a streaming fit
 settles its shape over the first frames), ``mocap_framerate``
-(float: the uniform time grid's rate, :mod:`timegrid`, ``fps`` or from the timestamps),
+(float: the uniform time grid's rate, :mod:`timegrid`, ``fps`` or from the timestamps, their
+frame slots counted in the cameras' frame period the pipeline gives, ``frame_period``),
 ``gender`` (str: the output's ``gender``, else the fitting body model's, else "neutral"). Extra keys readers can ignore: ``betas_per_frame`` (T, B), ``timestamps_ns``
 (T,), ``scale`` (T,) (mocapd's global scale: posed point = scale * model point + trans; 1.0 for
 plain SMPL), ``tracking`` (T,) str, ``filled`` (T,) bool (a grid slot no pose fell in,
@@ -301,11 +302,14 @@ class AmassWriter:
     (:func:`open_journal`): its header follows with the first frame."""
 
     def __init__(self, path: str | Path, fps: float | None = None, gender: str = "neutral",
-                 next_take: bool = False) -> None:
+                 next_take: bool = False, frame_period=None) -> None:
         # (next_take: a rotation's, on the next free name as expected: no warning)
         self.path, self._fd = open_journal(Path(path), warn=not next_take)  # the npz (may be moved before close)
         self.journal = journal_of(self.path)  # fixed for the take
         self.fps, self.gender = fps, gender
+        # () -> the cameras' frame period in s (or None): without fps, the grid's rate is fixed
+        # with it at the journal's header (which keeps it for a recovery)
+        self._frame_period = frame_period
         self.frames = 0
         self.t_first: int | None = None  # the first pose's timestamp (the take's start, ns)
         self.written = (0, 0, 0.0)  # (frames on the grid, gap slots filled, rate Hz) once closed
@@ -321,6 +325,9 @@ class AmassWriter:
         self._failing = False  # the last append was refused (retried every FLUSH_S)
 
     def _header(self) -> None:
+        period = self._frame_period() if self.fps is None and self._frame_period is not None else None
+        if period:
+            self.fps = 1.0 / grid_spacing([r[0] for r in self._buf], None, period)
         head = {"magic": _MAGIC, "version": _VERSION, "n_betas": self._n_betas, "fps": self.fps,
                 "gender": self.gender, "npz": self.path.name}  # fmt: skip
         line = (json.dumps(head) + "\n").encode()
@@ -456,6 +463,9 @@ class AmassSink(EventSink):
         self.fps, self.gender = cfg.fps, cfg.gender  # None: the body model's (body_gender)
         # the fitting body model's gender (BodyModel.gender), set by the pipeline before start
         self.body_gender: str | None = None
+        # () -> the cameras' frame period (s) or None, set by the pipeline before start
+        # (Pipeline.frame_period_s): the grid's rate without fps
+        self.frame_period = None
         self.writer: AmassWriter | None = None
         self._last = (0, 0, 0)  # (frames, skipped, lost) of the last closed take
         self._recovery: threading.Thread | None = None
@@ -477,7 +487,7 @@ class AmassSink(EventSink):
         if self._recovery is None or not self._recovery.is_alive():
             self._recovery = threading.Thread(target=self._recover, name=f"{self.name}-recover", daemon=True)
             self._recovery.start()
-        self.writer = AmassWriter(self.base, self.fps, self.take_gender())
+        self.writer = AmassWriter(self.base, self.fps, self.take_gender(), frame_period=self.frame_period)
         self.path = self.writer.path
 
     def _recover(self) -> None:
@@ -511,7 +521,8 @@ class AmassSink(EventSink):
             return
         self._join_closing()  # one take's npz at a time: the memory stays one take's
         try:
-            nxt = AmassWriter(self.base, self.fps, self.take_gender(), next_take=True)
+            nxt = AmassWriter(self.base, self.fps, self.take_gender(), next_take=True,
+                              frame_period=self.frame_period)
         except (MocapError, OSError) as e:
             self._error(e)
             log.warning("sink %s: cannot open the next take (%s); %s goes on", self.name, e, w.path.name)

@@ -141,9 +141,10 @@ class BvhWriter:
     ``Frames:`` field always counts the whole frames in the file.
     """
 
-    def __init__(self, path: str | Path, fps: float | None = None, settle: int = 30) -> None:
+    def __init__(self, path: str | Path, fps: float | None = None, settle: int = 30, frame_period=None) -> None:
         self.path = Path(path)
         self.fps = fps
+        self._frame_period = frame_period  # () -> the cameras' frame period (s) or None: the grid without fps
         self.settle = max(1, int(settle))
         self.frames = 0  # frames of the take (in the file, or in memory while the disk refuses them)
         self.skipped = 0  # non-finite poses
@@ -164,7 +165,8 @@ class BvhWriter:
 
     def _start(self) -> None:
         off = np.median(np.array(self._offsets[: self.settle]), axis=0)
-        grid = GridResampler(grid_spacing([t for t, _, _ in self._pending], self.fps))
+        period = self._frame_period() if self.fps is None and self._frame_period is not None else None
+        grid = GridResampler(grid_spacing([t for t, _, _ in self._pending], self.fps, period))
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             while True:  # never over a file that appeared while the skeleton settled: the next name
@@ -375,6 +377,9 @@ class BvhSink(EventSink):
         super().__init__(cfg.sink_name, max(cfg.queue, 64))  # files want every pose: a deeper queue
         self.path = self._asked = path
         self.fps = cfg.fps
+        # () -> the cameras' frame period (s) or None, set by the pipeline before start
+        # (Pipeline.frame_period_s): the grid's rate without fps
+        self.frame_period = None
         self.writer: BvhWriter | None = None
         self._since_flush = 0
 
@@ -382,7 +387,7 @@ class BvhSink(EventSink):
         # never over an earlier take (a reload, a restart); the name asked for, not the last
         # take's (an open after a fault named the next take take-2-2.bvh)
         self.path = take_path(self._asked)
-        self.writer = BvhWriter(self.path, self.fps)
+        self.writer = BvhWriter(self.path, self.fps, frame_period=self.frame_period)
 
     def _handle(self, pose) -> None:
         self.writer.write(pose)

@@ -26,16 +26,25 @@ MAX_BACK_S = 0.5
 ESTIMATE_FRAMES = 30  # without a configured fps, the spacing comes from this many first poses
 
 
-def grid_spacing(t_ns: Sequence[int], fps: float | None = None) -> float:
+def grid_spacing(t_ns: Sequence[int], fps: float | None = None, frame_period_s: float | None = None) -> float:
     """The grid's spacing in seconds: ``1 / fps``, else from the timestamps (the first
     :data:`ESTIMATE_FRAMES`): their median interval counts the slots they span (a dropped
     frame is two), and the span over that count is the spacing, free of the bias a jitter
-    pattern gives the median itself; 1/30 s with fewer than two distinct times."""
+    pattern gives the median itself; 1/30 s with fewer than two distinct times.
+    ``frame_period_s``: the cameras' frame period (the pipeline's, from all their frames):
+    each interval counts the frames it spans in it instead (the first poses come slowly while
+    the kernels compile: their median was four 60 fps frames, a 15 fps grid); one pose alone,
+    that period."""
     if fps:
         return 1.0 / float(fps)
     t = np.asarray(t_ns[:ESTIMATE_FRAMES], dtype=np.float64) * 1e-9
     d = np.diff(t)
     d = d[d > 0]
+    if frame_period_s:
+        if not len(d):
+            return 1.0 / snap_rate(1.0 / float(frame_period_s))
+        n = int(np.maximum(np.round(d / float(frame_period_s)), 1).sum())
+        return 1.0 / snap_rate(n / float(d.sum()))
     if not len(d):
         return 1.0 / 30.0
     n = round((t[-1] - t[0]) / float(np.median(d)))
