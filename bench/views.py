@@ -6,7 +6,8 @@
 For each subset, ``mocapd demo --views SUBSET`` (every frame, the shipped config and model)
 gives the poses; every view left out of the subset scores them against its own 2D keypoints
 (perception over that view alone, ``mocapd demo --views camXX``; confidence > 0.5, same
-timestamps): mean and median pixel distance of the fitted body's keypoints. The swaps the
+timestamps): mean and median pixel distance of the fitted body's keypoints, each frame's body
+of its own shape (the poses file's ``betas_per_frame``; a file without it: the last pose's). The swaps the
 fusion undid (per camera and left/right group) come from the demo's summary. Recordings are
 cached in ``out/bench_views/`` (delete it after changing the pipeline). A pair that includes
 cam02, the view that labels the legs and arms the other way round on frames 33-70, is where
@@ -47,6 +48,9 @@ def score(body, poses: Path, held: HeldOutView) -> dict:
     ok = np.isfinite(d["poses"]).all(1)
     T = int(ok.sum())
     betas = np.broadcast_to(d["betas"], (T, d["betas"].size))
+    if "betas_per_frame" in d.files:  # each frame's own shape (a streaming fit settles it): the
+        rows = d["betas_per_frame"][ok]  # last pose's `betas` for a row without one
+        betas = np.where(np.isfinite(rows).all(1, keepdims=True), rows, betas)
     e = held.errors(body, d["timestamps_ns"][ok], d["poses"][ok], betas, d["trans"][ok], d["scale"][ok])
     return _stats(e)
 
