@@ -8,7 +8,8 @@ the shipped model, publishing to VMC (127.0.0.1) and WebSocket outputs, and
 writes into ``--out`` (default ``out/demo``): ``demo.mcap`` (recording),
 ``poses.npz``, ``overlay.mp4`` (keypoints, skeleton and projected body mesh
 over the frames), ``contact_sheet.png``, ``calibration.toml`` (replacing only an earlier
-demo's files of those names: :func:`output_problem`), then prints a summary table.
+demo's files of those names, known by their mark, :data:`DEMO_MARK`: :func:`output_problem`),
+then prints a summary table.
 
 When a stage it needs has not been built, it says which and stops: it never
 fakes a part of the path.
@@ -17,8 +18,10 @@ fakes a part of the path.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import logging
+import struct
 import sys
 from pathlib import Path
 
@@ -26,7 +29,7 @@ import cv2
 import numpy as np
 
 from mocapd.daemon.config import load_config, validate_dict
-from mocapd.daemon.errors import ConfigError, MocapError
+from mocapd.daemon.errors import ConfigError, MocapError, RecordingError
 from mocapd.fitting.types import HALPE_BONES
 
 log = logging.getLogger("mocapd.demo")
@@ -112,19 +115,94 @@ OUTPUTS = {"poses.npz": "npz", "demo.mcap": "mcap", "overlay.mp4": "video", "con
            "calibration.toml": "calibration"}
 
 
+#: the mark the demo's outputs carry (the poses' zip comment, the recording's ``mocapd``
+#: metadata ``writer``, a ``free`` box closing the video, the contact sheet's PNG text chunk),
+#: by which a rerun tells them from a user's file of the same name and kind
+DEMO_MARK = "mocapd demo"
+_VIDEO_MARK = struct.pack(">I", 8 + len(DEMO_MARK)) + b"free" + DEMO_MARK.encode("ascii")
+
+
+def save_poses(path: Path, arrays: dict) -> Path:
+    """The demo's poses.npz: replay's POSES.npz with the demo's mark as its zip comment."""
+    from mocapd.daemon.writable import save_npz_deterministic
+
+    return save_npz_deterministic(path, arrays, comment=DEMO_MARK.encode("ascii"))
+
+
+def demo_recorder(path, cfg=None, **kw):
+    """The demo's recorder: its ``mocapd`` metadata names the demo as the writer."""
+    from mocapd.drivers.recording import McapRecorder
+
+    return McapRecorder(path, cfg, metadata={"writer": DEMO_MARK}, **kw)
+
+
+def mark_video(path: Path) -> None:
+    """The demo's mark as a ``free`` box at the end of its MP4 (players skip free boxes)."""
+    with open(path, "ab") as f:
+        f.write(_VIDEO_MARK)
+
+
+def write_sheet(path: Path, img: np.ndarray) -> Path:
+    """The contact sheet, marked as the demo's (a PNG text chunk)."""
+    from mocapd.daemon.writable import write_marked_image
+
+    return write_marked_image(path, img, DEMO_MARK)
+
+
+def _marked(p: Path, kind: str) -> bool:
+    """Whether the file ``p`` (of the demo's ``kind`` there) carries the demo's mark."""
+    import zipfile
+
+    from mocapd.daemon.writable import image_marked
+
+    try:
+        if kind == "npz":
+            with zipfile.ZipFile(p) as z:
+                return z.comment == DEMO_MARK.encode("ascii")
+        if kind == "video":
+            with open(p, "rb") as f:
+                f.seek(-len(_VIDEO_MARK), 2)
+                return f.read() == _VIDEO_MARK
+        if kind == "image":
+            return image_marked(p, DEMO_MARK)
+        if kind == "mcap":
+            from mcap.records import Message, Metadata
+
+            from mocapd.drivers.recording import iter_records
+
+            for r in iter_records(p):  # (the metadata comes before the first message)
+                if isinstance(r, Metadata) and r.name == "mocapd":
+                    return r.metadata.get("writer") == DEMO_MARK
+                if isinstance(r, Message):
+                    return False
+    except (OSError, zipfile.BadZipFile, RecordingError, ImportError):
+        return False
+    return False
+
+
 def output_problem(out: Path) -> str | None:
     """Why the demo must not write into ``out``: one of its file names there holds something
     that is no earlier demo's output (a user's poses, recording, video, image or calibration:
-    ``--out .`` in a project folder replaced them without a word); None when it may."""
+    ``--out .`` in a project folder replaced them without a word); None when it may. A file of
+    the demo's kind is its own when it carries the demo's mark (:data:`DEMO_MARK`); the outputs
+    of a version before the marks are known by the demo's calibration beside them, where none
+    of its files there carries a mark."""
     import tomllib
 
     from mocapd.daemon.replay import POSES_MEMBERS
     from mocapd.daemon.writable import foreign_file
 
+    unmarked = []
     for name, kind in OUTPUTS.items():
         p = out / name
         if kind != "calibration":
             what = foreign_file(p, kind, npz_members=POSES_MEMBERS)
+            if what is None and p.is_file() and p.stat().st_size:
+                if _marked(p, kind):
+                    unmarked.append(None)
+                else:
+                    unmarked.append((p, {"npz": "a poses npz", "mcap": "an MCAP recording", "video": "a video",
+                                         "image": "an image"}[kind]))
         elif (what := foreign_file(p, "text")) == "a text file":
             try:
                 meta = tomllib.loads(p.read_text(encoding="utf-8")).get("metadata", {})
@@ -139,6 +217,11 @@ def output_problem(out: Path) -> str | None:
             what = None if own else "a calibration or other text file, not the demo's"
         if what is not None:
             return f"{p} exists and is {what}"
+    # (a folder of an earlier version's demo: its calibration, none of its outputs marked)
+    earlier = (out / "calibration.toml").is_file() and None not in unmarked
+    for u in unmarked:
+        if u is not None and not earlier:
+            return f"{u[0]} exists and is {u[1]}, not one mocapd demo wrote"
     return None
 
 
@@ -269,6 +352,7 @@ def render_overlay(video: Path, run, view: str, body, out_video: Path | None,
     cap.release()
     if writer is not None:
         writer.release()
+        mark_video(out_video)
     if out_sheet is not None and frames_out:
         idx = np.linspace(0, len(frames_out) - 1, min(sheet_n, len(frames_out))).round().astype(int)
         tiles = [cv2.resize(frames_out[k], None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA) for k in idx]
@@ -276,7 +360,7 @@ def render_overlay(video: Path, run, view: str, body, out_video: Path | None,
         while len(tiles) % cols:
             tiles.append(np.zeros_like(tiles[0]))
         rows = [np.hstack(tiles[k:k + cols]) for k in range(0, len(tiles), cols)]
-        cv2.imwrite(str(out_sheet), np.vstack(rows))
+        write_sheet(out_sheet, np.vstack(rows))
     return {"frames": i, "with_keypoints": drawn, "with_mesh": meshes}
 
 
@@ -293,11 +377,11 @@ def main(args) -> int:
         print("(nothing was faked; run it again once they have landed)", file=sys.stderr)
         return 3
     from mocapd.calibration.formats import import_qca, save_calibration, to_y_up
+    from mocapd.daemon.pipeline import default_components
     from mocapd.daemon.replay import (
         format_table,
         results_to_arrays,
         run_replay,
-        save_npz_deterministic,
         summary_rows,
     )
     from mocapd.fitting.body_model import load_body_model
@@ -352,12 +436,13 @@ def main(args) -> int:
     with serve_for_cli(cfg.preview, enabled=not args.no_preview, optional=True) as preview:
         print(f"replaying {len(used)} view(s) {names} ({'realtime' if args.realtime else 'every frame'}) -> "
               f"VMC udp://127.0.0.1:{VMC_PORT}, WebSocket ws://127.0.0.1:{WS_PORT}", flush=True)
+        # (the recording marked as the demo's: output_problem)
+        comp = dataclasses.replace(default_components(), make_recorder=demo_recorder)
         run = run_replay(cfg, fast=not args.realtime, calibration=calib, out_recording=out / "demo.mcap",
-                         max_frames=args.max_frames, preview=preview)
+                         max_frames=args.max_frames, preview=preview, components=comp)
     if not run.results:
         raise MocapError("the demo processed no frame")
-    poses = save_npz_deterministic(out / "poses.npz", results_to_arrays(run.results, run.cameras,
-                                                                        gender=run.extra.get("gender")))
+    poses = save_poses(out / "poses.npz", results_to_arrays(run.results, run.cameras, gender=run.extra.get("gender")))
     rows = summary_rows(run) + (synced.rows() if synced else [])
     if not args.no_video:
         body = load_body_model(cfg.fitting.body)

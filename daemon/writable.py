@@ -304,13 +304,15 @@ def replace_atomically(path: str | Path, write) -> Path:
     return path
 
 
-def save_npz_deterministic(path: str | Path, arrays: dict) -> Path:
+def save_npz_deterministic(path: str | Path, arrays: dict, comment: bytes = b"") -> Path:
     """An .npz numpy can load, byte-identical for identical arrays (fixed zip
-    dates, sorted members, stored uncompressed, no pickles)."""
+    dates, sorted members, stored uncompressed, no pickles). ``comment``: the zip's comment,
+    which numpy does not read (a writer's mark: ``mocapd demo``'s poses carry one)."""
     path = Path(path)
 
     def write(tmp: Path) -> None:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_STORED) as z:
+            z.comment = comment
             for name in sorted(arrays):
                 buf = io.BytesIO()
                 np.lib.format.write_array(buf, np.asarray(arrays[name]), allow_pickle=False)

@@ -100,6 +100,65 @@ def test_an_earlier_demos_outputs_are_replaced(tmp_path):
     assert "calibration.toml exists and is a calibration or other text file" in demo.output_problem(tmp_path)
 
 
+def _demo_outputs(folder):
+    """The demo's outputs as it writes them, each with its mark (and its calibration)."""
+    from mocapd.calibration.camera import CameraModel
+    from mocapd.calibration.formats import save_calibration
+    from mocapd.daemon.replay import POSES_MEMBERS
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder
+
+    demo.save_poses(folder / "poses.npz", {m: np.zeros(2) for m in POSES_MEMBERS})
+    with demo.demo_recorder(folder / "demo.mcap") as rec:
+        assert isinstance(rec, McapRecorder)
+        rec.write_frame(Frame("cam01", np.zeros((8, 8, 3), np.uint8), 0, seq=0))
+    write_video(folder / "overlay.mp4", [np.zeros((16, 16, 3), np.uint8)] * 2, 30, "mp4v")
+    demo.mark_video(folder / "overlay.mp4")
+    demo.write_sheet(folder / "contact_sheet.png", np.zeros((4, 4, 3), np.uint8))
+    cam = CameraModel("cam01", np.diag([900.0, 900, 1]), np.zeros(5), (640, 480))
+    save_calibration({"cam01": cam}, folder / "calibration.toml", {"source": demo.DEMO_CALIBRATION_SOURCE})
+
+
+def _users_file(p):
+    """A file of the demo's name and kind that the user made (a replay's poses, a recording of
+    theirs, a video, an image)."""
+    from mocapd.daemon.replay import POSES_MEMBERS
+    from mocapd.drivers.frame import Frame
+    from mocapd.drivers.recording import McapRecorder
+
+    if p.name == "poses.npz":
+        np.savez(p, **{m: np.ones(2) for m in POSES_MEMBERS})
+    elif p.suffix == ".mcap":
+        with McapRecorder(p) as rec:
+            rec.write_frame(Frame("cam01", np.zeros((8, 8, 3), np.uint8), 0, seq=0))
+    elif p.suffix == ".mp4":
+        write_video(p, [np.full((16, 16, 3), 9, np.uint8)] * 2, 30, "mp4v")
+    else:
+        cv2.imwrite(str(p), np.full((4, 4, 3), 9, np.uint8))
+
+
+@pytest.mark.parametrize("name", ["poses.npz", "demo.mcap", "overlay.mp4", "contact_sheet.png"])
+def test_a_file_of_the_demos_kind_that_it_did_not_write_is_refused(tmp_path, capsys, monkeypatch, name):
+    """The demo replaced any replay poses.npz, MCAP recording, video or image of its names:
+    ``mocapd demo --out .`` in a take's folder replaced the user's own poses.npz (a replay's)
+    or recording. Its outputs carry a mark of their own now (the poses' zip comment, the
+    recording's metadata, a free box at the end of the video, the image's text chunk): a rerun
+    replaces what it wrote, and a file of its kind without the mark is refused."""
+    from mocapd.daemon.cli import main
+
+    _demo_outputs(tmp_path)
+    assert demo.output_problem(tmp_path) is None  # a rerun replaces its own
+    p = tmp_path / name
+    p.unlink()
+    _users_file(p)
+    before = p.read_bytes()
+    monkeypatch.setattr(demo, "_fetch", lambda: pytest.fail("the demo started"))
+    assert main(["demo", "--out", str(tmp_path), "--no-preview", "--no-video"]) == 2
+    err = capsys.readouterr().err
+    assert f"--out {tmp_path}: {p} exists and is " in err and "not one mocapd demo wrote" in err, err
+    assert p.read_bytes() == before
+
+
 def test_overlay_draws_keypoints_and_mesh(tmp_path):
     from mocapd.calibration.camera import CameraModel
     from mocapd.daemon.pipeline import FrameResult
@@ -175,6 +234,7 @@ def test_demo_draws_a_downscaled_video_through_the_calibration_at_its_size(tmp_p
         comp = make_components(FakeRig(), [FakeSink(queue_len=100)])
         comp.open_camera, comp.make_detector = open_camera, Gathered
         kw.pop("out_recording")  # the fakes have no recorder
+        kw.pop("components")
         runs.append(real_replay(cfg, components=comp, **kw))
         return runs[-1]
 
@@ -186,6 +246,8 @@ def test_demo_draws_a_downscaled_video_through_the_calibration_at_its_size(tmp_p
     args = argparse.Namespace(multiview=False, views=None, config=None, out=str(tmp_path / "out"), realtime=False,
                               max_frames=None, no_preview=True, no_video=False)
     assert demo.main(args) == 0
+    for name, kind in (("poses.npz", "npz"), ("overlay.mp4", "video"), ("contact_sheet.png", "image")):
+        assert demo._marked(tmp_path / "out" / name, kind), name  # (its own: a rerun replaces them)
     (run,) = runs
     assert run.calibration["cam01"].size_wh == (640, 480)  # as the pipeline used it
     np.testing.assert_allclose(run.calibration["cam01"].K, half.K)
@@ -289,6 +351,7 @@ def test_demo_on_the_real_clip_writes_everything(tmp_path, pose2sim_demo):
     assert r.returncode == 0, r.stderr[-3000:]
     for f in ("demo.mcap", "poses.npz", "overlay.mp4", "contact_sheet.png", "calibration.toml"):
         assert (out / f).stat().st_size > 0, f
+    assert demo._marked(out / "demo.mcap", "mcap") and demo.output_problem(out) is None  # (a rerun replaces them)
     for word in ("frames", "tracking", "perception latency", "e2e latency", "sink vmc", "sink websocket"):
         assert word in r.stdout
     d = np.load(out / "poses.npz")
