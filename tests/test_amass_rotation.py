@@ -101,6 +101,22 @@ def test_poses_across_the_boundary_land_in_the_next_take(sink, tmp_path):
     assert st["rotations"] == 3 and Path(st["path"]).name == "take-4.npz" and st["errors"] == 0
 
 
+def test_a_take_rotates_at_max_take_s_of_pose_time_across_a_clock_that_went_back(sink, tmp_path):
+    """A take's length was its pose time since its first pose: after the poses' clock went back
+    (here from 100 s to 2 s: a camera's clock reset) that was negative, and the take never
+    rotated until the new clock passed the old one (98 s later here; a clock reset by hours,
+    hours of take held at once at close). It counts the pose time the take covered: 1 s takes
+    of 10 ms poses rotate every 100 poses across the step too."""
+    ts = [100 * 10**9 + k * 10_000_000 for k in range(50)] + [2 * 10**9 + k * 10_000_000 for k in range(150)]
+    s = sink(tmp_path, max_take_s=1, fps=100)
+    feed(s, _at(ts))
+    s.stop(5.0)
+    z = _takes(tmp_path, ["take.npz", "take-2.npz"])
+    assert [len(_pose_times(v)) for v in z.values()] == [101, 99], [len(_pose_times(v)) for v in z.values()]
+    np.testing.assert_array_equal(np.concatenate([_pose_times(v) for v in z.values()]), ts)
+    assert s.stats()["rotations"] == 1
+
+
 def test_the_next_takes_follow_the_free_name_rule(sink, tmp_path):
     """Yesterday's take.npz and take-3.npz stay as they were; the takes go to the first free
     names: take-2, take-4, take-5."""

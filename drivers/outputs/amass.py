@@ -31,7 +31,8 @@ failure and the recovery logged), in parts of whole records: what fits is kept.
 
 Building the npz holds about 2 KB a frame at once (the journal read whole, the grid, the
 arrays: measured ~190 MiB at 100k frames, ~570 MiB at 300k), so the sink rotates: once a
-take spans ``max_take_s`` of pose time (``[[outputs]]`` key, default 900 s; 0: never), the
+take spans ``max_take_s`` of pose time (``[[outputs]]`` key, default 900 s; 0: never; the time
+its poses cover: a step back of their clock adds none), the
 first pose at or past it opens the next take (:func:`take_path`'s next free name: the
 journal before still reserves its own) after the take's buffered frames are flushed, and
 the take's npz is written from its journal in a thread, the journal locked until it is
@@ -312,6 +313,9 @@ class AmassWriter:
         self._frame_period = frame_period
         self.frames = 0
         self.t_first: int | None = None  # the first pose's timestamp (the take's start, ns)
+        # the pose time the take covers (its steps forward: a clock that went back adds none)
+        self.span_ns = 0
+        self._t_last: int | None = None
         self.written = (0, 0, 0.0)  # (frames on the grid, gap slots filled, rate Hz) once closed
         self.skipped = 0
         self.lost = 0
@@ -373,6 +377,8 @@ class AmassWriter:
                           str(pose.tracking).encode("ascii", "replace")[:_TRACKING_BYTES]))  # fmt: skip
         if self.t_first is None:
             self.t_first = int(pose.timestamp_ns)
+        self.span_ns = self.span_with(int(pose.timestamp_ns))
+        self._t_last = int(pose.timestamp_ns)
         self.frames += 1
         if len(self._buf) > MAX_BUFFERED:
             drop = len(self._buf) - MAX_BUFFERED
@@ -384,6 +390,12 @@ class AmassWriter:
         else:
             self.flush_if_due()
         return True
+
+    def span_with(self, t_ns: int) -> int:
+        """The pose time the take would cover with a pose at ``t_ns`` (ns)."""
+        if self._t_last is None or t_ns <= self._t_last:
+            return self.span_ns
+        return self.span_ns + t_ns - self._t_last
 
     def flush_if_due(self) -> None:
         if self._buf and time.monotonic() - self._flushed_at >= FLUSH_S:
@@ -499,7 +511,9 @@ class AmassSink(EventSink):
 
     def _handle(self, pose) -> None:
         w = self.writer
-        if (self.max_take_ns and w.t_first is not None and pose.timestamp_ns - w.t_first >= self.max_take_ns
+        # (the pose time it covers: a clock that went back made its time since the first pose
+        # negative, and the take did not rotate until the new clock had passed the old)
+        if (self.max_take_ns and w.t_first is not None and w.span_with(int(pose.timestamp_ns)) >= self.max_take_ns
                 and pose.is_finite()):  # fmt: skip
             self._rotate()
         self.writer.write(pose)
