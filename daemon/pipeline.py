@@ -1193,6 +1193,8 @@ class Pipeline:
                     s.body_gender = getattr(self._body, "gender", None)
                 if hasattr(s, "frame_period"):  # (an AMASS grid without fps: the cameras' rate)
                     s.frame_period = self.frame_period_s
+                if hasattr(s, "file_time"):  # (the WebSocket hello names the poses' clock)
+                    s.file_time = bool(self.data_time)
             self._fanout = self.comp.make_fanout(self._sinks)
             self._fanout.start()
         if (c.recording.enabled or self.recording_path is not None) and not self.keypoints_only:

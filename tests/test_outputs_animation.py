@@ -429,6 +429,36 @@ def ws_sink(**kw):
     return s
 
 
+def test_websocket_hello_says_which_clock_the_pose_times_are_on():
+    """The hello said "monotonic clock at capture" in a replay too, whose poses carry the files'
+    own time from the take's start: a client that took it for this host's clock (latency =
+    now - timestamp) read the machine's uptime. The pipeline tells the sink (``file_time``)."""
+    from websockets.sync.client import connect
+
+    from mocapd.daemon.pipeline import Pipeline
+
+    s = ws_sink()
+    try:
+        with connect(f"ws://127.0.0.1:{s.port}/") as ws:
+            assert json.loads(ws.recv(timeout=2))["units"]["timestamp_ns"] == "ns, monotonic clock at capture"
+        s.file_time = True
+        with connect(f"ws://127.0.0.1:{s.port}/") as ws:
+            unit = json.loads(ws.recv(timeout=2))["units"]["timestamp_ns"]
+        assert unit == "ns, the files' own time from the take's start (a replay)", unit
+    finally:
+        s.stop(1.0)
+    sys.path.insert(0, str(Path(__file__).parent))
+    from daemon_fakes import FakeRig, FakeSink, config, make_components
+
+    for data_time in (False, True):
+        sink = FakeSink()
+        sink.file_time = None
+        pipe = Pipeline(config(1), make_components(FakeRig(n_frames=3), [sink]), data_time=data_time)
+        pipe.start()
+        pipe.stop(2)
+        assert sink.file_time is data_time
+
+
 def test_websocket_schema_and_token():
     from websockets.exceptions import InvalidStatus
     from websockets.sync.client import connect

@@ -78,11 +78,14 @@ def _arr(a) -> list:
     return [_arr(r) for r in a]
 
 
-def hello_message() -> str:
+def hello_message(file_time: bool = False) -> str:
+    """The hello; ``file_time``: the poses carry the files' own time (a replay), not this
+    host's monotonic clock at capture."""
+    clock = "ns, the files' own time from the take's start (a replay)" if file_time else "ns, monotonic clock at capture"
     return json.dumps({"type": "hello", "schema": SCHEMA, "joints": list(SMPL_JOINTS),
                        "parents": SMPL_PARENTS.tolist(), "keypoints": list(HALPE_26),
                        "units": {"pose_aa": "rad (local axis-angle)", "joints": "m", "keypoints": "m",
-                                 "timestamp_ns": "ns, monotonic clock at capture"}})
+                                 "timestamp_ns": clock}})
 
 
 def pose_message(pose) -> str:
@@ -126,6 +129,8 @@ class WebSocketSink(EventSink):
         self.client_skips = 0
         self.connections = 0
         self.client_messages = 0  # messages clients sent (read and dropped)
+        # the poses carry the files' own time (a replay), set by the pipeline before start
+        self.file_time = False
 
     # ------------------------------------------------------------ server
     def _authorised(self, request) -> bool:
@@ -174,7 +179,7 @@ class WebSocketSink(EventSink):
         unacked: deque = deque()  # pong futures of the pings sent after this client's poses
         reader = asyncio.create_task(self._discard_incoming(ws))
         try:
-            await ws.send(hello_message())
+            await ws.send(hello_message(bool(self.file_time)))
             while not self._closing:
                 await c.event.wait()
                 c.event.clear()
