@@ -87,6 +87,9 @@ def record(cfg, out: Path, *, cameras: list[str] | None = None, duration_s: floa
         raise ConfigError("no cameras to record (check [[cameras]] and --camera)")
     calib = _calibration(cfg) if calibration else {}
     sources = []
+    # a live camera's frames are stamped at capture, after it opened: the recording's start is
+    # before they open, less the most negative time_offset_ms (stamps moved back by it)
+    began = time.monotonic_ns() + round(min([0.0, *(c.time_offset_ms for c in cams_cfg)]) * 1e6)
     try:
         for c in cams_cfg:
             src = open_camera(c, calib.get(c.name))
@@ -96,11 +99,12 @@ def record(cfg, out: Path, *, cameras: list[str] | None = None, duration_s: floa
         counts = {s.name: 0 for s in sources}
         errors: list[BaseException] = []
         # file-like cameras stamp their frames from the timeline's epoch: the recording's start
-        # (the first message written was whichever camera's thread came first); a live camera's
-        # first frame may be stamped before it (a driver's buffer), so its recording keeps the first's
+        # (the first message written was whichever camera's thread came first, and another
+        # camera's earlier frame then lay before it); live ones (or a rig of both) from before
+        # they opened (a driver's buffer holds frames captured after its camera opened)
         timed = all(hasattr(s, "join_timeline") for s in sources)
         with McapRecorder(out, cfg.recording, metadata={"cameras": ",".join(counts)},
-                          start_ns=epoch if timed else None) as rec:
+                          start_ns=epoch if timed else began) as rec:
             if calib:
                 rec.write_calibration({k: v for k, v in calib.items() if k in counts} or calib)
 

@@ -29,7 +29,8 @@ own time for a replay (``mocapd replay --out-recording``). The ``mocapd``
 metadata record is written just before the first message and holds the start
 on the messages' clock (``start_monotonic_ns``: the writer's ``start_ns``, else
 the first message's time; a replay's recording is given 0, the rig's time 0,
-``mocapd record`` of file cameras their timeline's epoch, and the daemon's the rig's time 0 as it
+``mocapd record`` of file cameras their timeline's epoch (of live ones: when it began, before
+they opened, less the most negative ``time_offset_ms``), and the daemon's the rig's time 0 as it
 knows it at the first message, ``Pipeline._live_recording_start``; ``clock`` says ``monotonic`` when that is within 5 s
 of this host's monotonic clock, else ``file``) and the wall-clock time
 (``start_unix_ns``) for tools that want dates. A calibration written without a

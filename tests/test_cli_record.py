@@ -244,3 +244,52 @@ def test_the_recordings_start_is_the_rigs_timeline_start_whichever_camera_writes
     assert r.complete
     firsts = {k: v[0].timestamp_ns for k, v in r.frames.items()}
     assert set(firsts.values()) == {r.start_ns + 5_000_000}, (firsts, r.start_ns)
+
+
+def test_a_live_recordings_start_lies_before_every_cameras_first_frame(tmp_path, monkeypatch):
+    """Live cameras (no file timeline): the recording started at the first message written,
+    whichever camera's thread came first. A camera whose stamps are moved back
+    (``time_offset_ms`` -200: a slower pipeline than the other's) wrote after the other and
+    its first frame lay 200 ms before the start, replayed at a negative time. The start is
+    when the recording began, before the cameras opened (a frame is stamped after its camera
+    opened), less the most negative ``time_offset_ms``."""
+    import threading
+
+    from mocapd.daemon.cli_record import record
+    from mocapd.daemon.config import load_config
+    from mocapd.drivers import cameras
+    from mocapd.drivers.frame import Frame
+
+    left_read = threading.Event()
+
+    class Live:  # a webcam: stamped at capture on the host clock, no file timeline
+        at_end = False
+        stats = cameras.CameraStats()
+
+        def __init__(self, cfg, model=None):
+            self.name, self.shift = cfg.name, round(cfg.time_offset_ms * 1e6)
+
+        def open(self):
+            return self
+
+        def read(self, timeout):
+            if self.name == "right":
+                left_read.wait(2)
+                time.sleep(0.02)
+            time.sleep(0.01)
+            f = Frame(self.name, np.zeros((8, 8, 3), np.uint8), time.monotonic_ns() + self.shift, seq=0)
+            left_read.set()
+            return f
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(cameras, "open_camera", Live)
+    cfg = write_config(tmp_path)
+    cfg.write_text(cfg.read_text().replace('path = "toy"\n', 'path = "toy"\ntime_offset_ms = -200.0\n'))
+    out = tmp_path / "live.mcap"
+    record(load_config(cfg), out, max_frames=3)
+    r = read_recording(out)
+    firsts = {k: v[0].timestamp_ns for k, v in r.frames.items()}
+    assert firsts["right"] < firsts["left"]  # (the case: its first frame lies before the other's)
+    assert r.start_ns <= min(firsts.values()), (r.start_ns, firsts)
