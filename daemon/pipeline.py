@@ -1213,6 +1213,11 @@ class Pipeline:
             self._warm_up()
         for w in self.workers.values():
             w.prepare()
+        # the live recording's start (_live_recording_start): now, as no camera has opened yet
+        # (the detectors' load above took seconds, a gap before the first frame), less the most
+        # negative time_offset_ms (stamps moved back by it)
+        shift_ms = min([0.0, *(c.time_offset_ms for c in self.cfg.cameras)])
+        self._recording_began_ns = time.monotonic_ns() + int(round(shift_ms * 1e6))
         for w in self.workers.values():
             w.start()
         for target, name in ((self._sync, "sync"), (self._perceive_sets, "perception"), (self._fusion, "fusion"),
@@ -1257,9 +1262,7 @@ class Pipeline:
         # often as not, and an earlier camera's frames then replayed before the start)
         if self.data_time:
             start = {"start_ns": 0}
-        else:  # live: the rig's time 0 (_live_recording_start)
-            shift_ms = min([0.0, *(c.time_offset_ms for c in self.cfg.cameras)])
-            self._recording_began_ns = time.monotonic_ns() + int(round(shift_ms * 1e6))
+        else:  # live: the rig's time 0 (_live_recording_start; _recording_began_ns set at the start)
             start = {"start_ns": self._live_recording_start}
         self._recorder = _RecorderThread(self.comp.make_recorder(path, self.cfg.recording, **start), self.lossless)
         self.recording_file = path
@@ -1279,12 +1282,12 @@ class Pipeline:
     def _live_recording_start(self) -> int:
         """The daemon's recording's start, asked for before its first message: the rig's time 0,
         as a replay's and ``mocapd record``'s are. Of file cameras (their frames on one file
-        timeline, ``time = epoch + pts``) the timeline's epoch; else when the recording began,
-        before any camera opened (a live camera's frames are stamped at capture, after that),
+        timeline, ``time = epoch + pts``) the timeline's epoch; else when the cameras were
+        started, before any opened (a live camera's frames are stamped at capture, after that),
         moved back by the most negative ``time_offset_ms`` (a camera whose stamps are moved
         back). It was the first message written: of several cameras whichever thread came first,
         and another camera's earlier frames then replayed before 0."""
-        began = self._recording_began_ns
+        began = self._recording_began_ns or time.monotonic_ns()  # (0: asked before the cameras start)
         epoch = self._file_epoch_ns
         if epoch is None:
             return began
