@@ -31,6 +31,7 @@ any of them for fakes; :func:`default_components` wires the real ones.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import itertools
@@ -119,7 +120,7 @@ class Components:
     build_sinks: Callable[..., list]  # (list[OutputConfig], config_dir) -> list[Sink]
     make_fanout: Callable[..., Any]  # (list[Sink]) -> SinkFanout
     make_grouper: Callable[..., Any] | None = None  # (names, tolerance_ms, max_wait_ms) -> FrameGrouper
-    make_recorder: Callable[..., Any] | None = None  # (path, RecordingConfig) -> McapRecorder
+    make_recorder: Callable[..., Any] | None = None  # (path, RecordingConfig, start_ns=...) -> McapRecorder
     load_calibration: Callable[..., dict] | None = None  # (path) -> {name: CameraModel}
     correct_swaps: Callable[..., tuple] | None = None  # (cams, uv, conf, groups, prior=) -> (uv, conf, swapped (C, G))
     # a set's only calibrated view placed by the last triangulated set (calibration.triangulate.one_view):
@@ -487,6 +488,29 @@ class _CameraWorker:
         self.frame_size: tuple[int, int] | None = None  # (w, h) of the latest frame
         self.uncalibrated = 0  # frames of a calibrated camera whose size the calibration cannot fit
         self._threads: list[threading.Thread] = []
+        # the latest intervals between this camera's frame stamps (all it delivers, before any
+        # is dropped for the fit: frame_period_s)
+        self._intervals: collections.deque = collections.deque(maxlen=120)
+        self._stamp_ns: int | None = None
+
+    def _note_stamp(self, ts: int) -> None:
+        if self._stamp_ns is not None and ts > self._stamp_ns:
+            self._intervals.append(ts - self._stamp_ns)
+        self._stamp_ns = ts
+
+    def frame_period_s(self) -> float | None:
+        """This camera's frame period: its source's own (a file's rate, a recording's), else
+        the median interval of its latest frame stamps (None before two frames)."""
+        nominal = getattr(self.src, "frame_period_s", None)
+        if callable(nominal):
+            try:
+                p = nominal()
+            except Exception:  # noqa: BLE001 - a source that cannot say: measured instead
+                p = None
+            if p:
+                return float(p)
+        d = list(self._intervals)
+        return float(np.median(d)) * 1e-9 if d else None
 
     def prepare(self) -> None:
         """Load this camera's detector (slow: done for every camera before any source starts,
@@ -613,6 +637,10 @@ class _CameraWorker:
                     continue
                 self.fault = None
                 due_ns = None
+                if not p.data_time and "pts_ns" in f.meta and p._file_epoch_ns is None:
+                    # a file camera played live: its timeline's epoch, the live recording's start
+                    p._file_epoch_ns = int(f.timestamp_ns) - int(f.meta["pts_ns"])
+                self._note_stamp(int(f.meta["pts_ns"]) if p.data_time and "pts_ns" in f.meta else f.timestamp_ns)
                 if p.data_time and "pts_ns" in f.meta:
                     # replay: the file's own time, identical on every run; the source's own stamp
                     # is when the frame was due on this host's monotonic clock (the file timeline's
@@ -920,6 +948,8 @@ class Pipeline:
         self._last_result_mono = 0.0  # when the latest frame set came through the fit stage
         self.recording_failed: str | None = None  # why the daemon's recording could not start
         self._recorder: _RecorderThread | None = None
+        self._recording_began_ns = 0  # (_live_recording_start)
+        self._file_epoch_ns: int | None = None  # a file camera's timeline epoch (its first frame's)
         self._fanout = None
         self._sinks: list = []
         self._started = False
@@ -1195,6 +1225,10 @@ class Pipeline:
                 s.lossless = self.lossless
                 if hasattr(s, "body_gender"):  # an AMASS take is of the body model that is fitted
                     s.body_gender = getattr(self._body, "gender", None)
+                if hasattr(s, "frame_period"):  # (an AMASS grid without fps: the cameras' rate)
+                    s.frame_period = self.frame_period_s
+                if hasattr(s, "file_time"):  # (the WebSocket hello names the poses' clock)
+                    s.file_time = bool(self.data_time)
             self._fanout = self.comp.make_fanout(self._sinks)
             self._fanout.start()
         if (c.recording.enabled or self.recording_path is not None) and not self.keypoints_only:
@@ -1213,6 +1247,11 @@ class Pipeline:
             self._warm_up()
         for w in self.workers.values():
             w.prepare()
+        # the live recording's start (_live_recording_start): now, as no camera has opened yet
+        # (the detectors' load above took seconds, a gap before the first frame), less the most
+        # negative time_offset_ms (stamps moved back by it)
+        shift_ms = min([0.0, *(c.time_offset_ms for c in self.cfg.cameras)])
+        self._recording_began_ns = time.monotonic_ns() + int(round(shift_ms * 1e6))
         for w in self.workers.values():
             w.start()
         for target, name in ((self._sync, "sync"), (self._perceive_sets, "perception"), (self._fusion, "fusion"),
@@ -1255,12 +1294,39 @@ class Pipeline:
         # a replay's frames carry the file's own time, from the rig's time 0: that is the
         # recording's start (the first message written was another camera's later frame as
         # often as not, and an earlier camera's frames then replayed before the start)
-        start = {"start_ns": 0} if self.data_time else {}
+        if self.data_time:
+            start = {"start_ns": 0}
+        else:  # live: the rig's time 0 (_live_recording_start; _recording_began_ns set at the start)
+            start = {"start_ns": self._live_recording_start}
         self._recorder = _RecorderThread(self.comp.make_recorder(path, self.cfg.recording, **start), self.lossless)
         self.recording_file = path
         if self.calibration:
             self._recorder.put("write_calibration", dict(self.calibration))
         log.info("recording to %s", path)
+
+    def frame_period_s(self) -> float | None:
+        """The rig's frame period in seconds: its slowest camera's (a set waits for every view),
+        each its source's own or the median interval of its frame stamps; None before any
+        camera has one. A file output without ``fps`` takes its grid from it: the poses come
+        slower than the frames while the kernels compile, and their first intervals gave a
+        60 fps video a 15 fps grid."""
+        ps = [p for w in self.workers.values() if (p := w.frame_period_s())]
+        return max(ps) if ps else None
+
+    def _live_recording_start(self) -> int:
+        """The daemon's recording's start, asked for before its first message: the rig's time 0,
+        as a replay's and ``mocapd record``'s are. Of file cameras (their frames on one file
+        timeline, ``time = epoch + pts``) the timeline's epoch; else when the cameras were
+        started, before any opened (a live camera's frames are stamped at capture, after that),
+        moved back by the most negative ``time_offset_ms`` (a camera whose stamps are moved
+        back). It was the first message written: of several cameras whichever thread came first,
+        and another camera's earlier frames then replayed before 0."""
+        began = self._recording_began_ns or time.monotonic_ns()  # (0: asked before the cameras start)
+        epoch = self._file_epoch_ns
+        if epoch is None:
+            return began
+        live = any(c.kind in ("v4l2", "oak") for c in self.cfg.cameras)  # (a rig of both: the earlier)
+        return min(epoch, began) if live else epoch
 
     # -- bookkeeping ------------------------------------------------------
     def _frame_arrived(self) -> None:

@@ -70,6 +70,44 @@ def test_vmc_time_steps_with_the_poses_after_long_uptime():
     np.testing.assert_allclose(np.diff(ts), 1 / 60, atol=1e-6)
 
 
+def _vmc_times(poses_ns):
+    from pythonosc.osc_bundle import OscBundle
+
+    sent = []
+
+    class Sock:
+        family = socket.AF_INET
+
+        def sendto(self, data, addr):
+            sent.append(data)
+
+        def close(self):
+            pass
+
+    (s,) = build_sinks([OutputConfig(kind="vmc")])
+    s.sock = Sock()
+    for t in poses_ns:
+        s._handle(make_pose(t_ns=t))
+    return np.array([OscBundle(d).content(0).params[0] for d in sent])
+
+
+def test_vmc_time_goes_on_across_a_clock_that_steps_back():
+    """A camera restart or a clock reset puts the poses' capture times back (here from 100 s to
+    2 s): /VMC/Ext/T stepped back with them, and VMC receivers take it for a monotonic clock
+    (an interpolating receiver held the avatar or blended toward stale frames). It goes on
+    from where it was, one pose interval on, and steps with the poses from there; a clock
+    that jumps ahead is followed."""
+    p = 16_666_667
+    before = [100 * 10**9 + k * p for k in range(5)]
+    after = [2 * 10**9 + k * p for k in range(5)]
+    ahead = [after[-1] + 10**9 + k * p for k in range(3)]
+    ts = _vmc_times(before + after + ahead)
+    assert (np.diff(ts) > 0).all(), ts
+    np.testing.assert_allclose(np.diff(ts[:10]), 1 / 60, atol=1e-6)  # (across the step too)
+    np.testing.assert_allclose(ts[10] - ts[9], 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.diff(ts[10:]), 1 / 60, atol=1e-6)
+
+
 def test_vmc_default_target():
     (s,) = build_sinks([OutputConfig(kind="vmc")])
     assert s.addr == ("127.0.0.1", 39539)
@@ -389,6 +427,36 @@ def ws_sink(**kw):
     s.start()
     assert s.wait_ready()
     return s
+
+
+def test_websocket_hello_says_which_clock_the_pose_times_are_on():
+    """The hello said "monotonic clock at capture" in a replay too, whose poses carry the files'
+    own time from the take's start: a client that took it for this host's clock (latency =
+    now - timestamp) read the machine's uptime. The pipeline tells the sink (``file_time``)."""
+    from websockets.sync.client import connect
+
+    from mocapd.daemon.pipeline import Pipeline
+
+    s = ws_sink()
+    try:
+        with connect(f"ws://127.0.0.1:{s.port}/") as ws:
+            assert json.loads(ws.recv(timeout=2))["units"]["timestamp_ns"] == "ns, monotonic clock at capture"
+        s.file_time = True
+        with connect(f"ws://127.0.0.1:{s.port}/") as ws:
+            unit = json.loads(ws.recv(timeout=2))["units"]["timestamp_ns"]
+        assert unit == "ns, the files' own time from the take's start (a replay)", unit
+    finally:
+        s.stop(1.0)
+    sys.path.insert(0, str(Path(__file__).parent))
+    from daemon_fakes import FakeRig, FakeSink, config, make_components
+
+    for data_time in (False, True):
+        sink = FakeSink()
+        sink.file_time = None
+        pipe = Pipeline(config(1), make_components(FakeRig(n_frames=3), [sink]), data_time=data_time)
+        pipe.start()
+        pipe.stop(2)
+        assert sink.file_time is data_time
 
 
 def test_websocket_schema_and_token():
@@ -978,6 +1046,38 @@ def test_amass_frames_are_on_the_same_uniform_grid_as_bvh(tmp_path):
     # the writer says what it wrote: the grid's frames and rate, not the poses received
     # (the log said 1757 frames for a file of 1769; audit)
     assert aw.frames == 47 and aw.written[:2] == (50, 3) and aw.written[2] == pytest.approx(60.0, rel=1e-6)
+
+
+def test_amass_without_fps_takes_the_cameras_frame_rate_not_the_first_poses(tmp_path):
+    """AMASS without ``fps`` took its grid from its first 30 poses, which come slowly while the
+    fitting kernels compile (the pipeline drops the frames it cannot fit): a looped 60 fps video
+    came out at 15.2 fps, every later pose merged four to a frame. The pipeline hands the sink
+    its cameras' frame period (a file's own rate, a live camera's median frame interval), and
+    the grid counts the poses' frame slots with it: 60 fps, every pose after the compile kept.
+    BVH's grid, fixed at its first poses, the same."""
+    from mocapd.drivers.outputs.amass import AmassWriter
+    from mocapd.drivers.outputs.bvh import BvhWriter
+
+    dt = 16_666_667
+    ks = [4 * i for i in range(30)] + [120 + i for i in range(60)]  # 1 pose in 4 frames, then each
+    poses = [make_pose(t_ns=10**9 + k * dt) for k in ks]
+    for period in (None, 1 / 60):
+        w = AmassWriter(tmp_path / f"{period}.npz", frame_period=None if period is None else (lambda p=period: p))
+        bw = BvhWriter(tmp_path / f"{period}.bvh", frame_period=None if period is None else (lambda p=period: p))
+        for p in poses:
+            w.write(p)
+            bw.write(p)
+        w.close()
+        bw.close()
+        z = np.load(tmp_path / f"{period}.npz")
+        rate = float(z["mocap_framerate"])
+        _, frame_time, frames = parse_bvh((tmp_path / f"{period}.bvh").read_text())
+        if period is None:  # (no camera rate known: the first poses' own, as before)
+            assert rate == pytest.approx(15.0, rel=1e-6) and frame_time == pytest.approx(1 / 15, abs=1e-8)
+        else:
+            assert rate == pytest.approx(60.0, rel=1e-6), rate
+            assert len(z["poses"]) == 180 and int((~z["filled"]).sum()) == len(poses)
+            assert frame_time == pytest.approx(1 / 60, abs=1e-8) and len(frames) == 180
 
 
 @pytest.mark.parametrize("fps", [30, 24, 20])
