@@ -266,14 +266,20 @@ class _StatsCollector:
         sk = GaugeMetricFamily("mocapd_sink_stat", "numeric statistics of each sink", labels=["sink", "stat"])
         sd = GaugeMetricFamily("mocapd_sink_down", "1 while a sink with a device or endpoint is not connected, "
                                "with its last error", labels=["sink", "reason"])
+        df = GaugeMetricFamily("mocapd_sink_device_fault", "1 while a hardware sink's device reports a fault of a "
+                               "part of the rig that the link goes on without (a servo in hardware error, a "
+                               "Maestro's error bits), with what", labels=["sink", "reason"])
         for name, d in s.get("sinks", {}).items():
             for key, val in (d or {}).items():
                 if isinstance(val, bool | int | float):
                     sk.add_metric([name, key], float(val))
             if "connected" in (d or {}) and not d["connected"]:
                 sd.add_metric([name, str(d.get("last_error") or "")], 1.0)
+            if (d or {}).get("device_fault"):
+                df.add_metric([name, str(d["device_fault"])], 1.0)
         yield sk
         yield sd
+        yield df
 
 
 class MetricsServer:
@@ -411,7 +417,9 @@ def format_status(m: dict[str, list[tuple[dict, float]]]) -> str:
     for lb, v in m.get("mocapd_sink_stat", []):
         sinks[lb["sink"]][lb["stat"]] = v
     sink_why = {lb["sink"]: lb.get("reason", "") for lb, v in m.get("mocapd_sink_down", []) if v}
+    sink_fault = {lb["sink"]: lb.get("reason", "") for lb, v in m.get("mocapd_sink_device_fault", []) if v}
     for name, d in sorted(sinks.items()):
         lines.append(f"sink {name}: " + ", ".join(f"{k} {v:g}" for k, v in sorted(d.items()))
-                     + (f"; not connected: {sink_why[name]}" if sink_why.get(name) else ""))
+                     + (f"; not connected: {sink_why[name]}" if sink_why.get(name) else "")
+                     + (f"; device fault: {sink_fault[name]}" if sink_fault.get(name) else ""))
     return "\n".join(lines)

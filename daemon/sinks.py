@@ -676,6 +676,10 @@ class HardwareSink(Sink):
                 "reconnects": max(0, self.reconnects - 1), "commands_sent": self.sent,
                 "ticks_skipped_backlog": self.ticks_skipped_backlog,
                 "positions_read": self.positions_read,
+                # what the device reports of a part of the rig while the link goes on (a servo in
+                # hardware error, a Maestro's error bits): how many were found, and those now
+                "device_faults": getattr(self.driver, "device_fault_reports", 0),
+                "device_fault": "; ".join(list(getattr(self.driver, "device_faults", {}).values())),
                 "bytes_sent": getattr(self.driver.link, "bytes_sent", 0),
                 "link_utilisation": round(self.budget.utilisation, 3)}
 

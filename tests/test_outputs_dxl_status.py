@@ -181,21 +181,73 @@ def test_healthy_servos_are_read_and_commanded(bus):
     assert wait_for(lambda: set(bus.torque.values()) == {0})
 
 
-def test_hardware_error_is_reported_and_retried_until_the_servo_is_rebooted(bus):
+def test_one_servos_hardware_error_is_reported_and_the_others_go_on(bus, caplog):
+    """A hardware error of one servo (it has switched its own torque off) reconnected the whole
+    chain, again and again until the servo was rebooted: every other servo was re-enabled and
+    ramped from where it was each time. Now the servo is named with its error (once, in the
+    log; in stats as the sink's device_fault while it lasts), the others keep being driven on
+    the same connection, and mocapd does not switch it on again by itself: rebooted by a
+    person, it stays off until an e-stop clear, which enables every servo."""
     s = sink_on(bus, status_timeout_ms=200.0)
     try:
         t = run(s, 0.0, 0.6)
         bus.overheat(2)
-        t = run(s, t, 0.6)
+        with caplog.at_level("WARNING"):
+            t = run(s, t, 1.6)  # three health reads after the fault
         st = s.stats()
-        assert not st["connected"] and st["errors"] >= 1
-        assert "Dynamixel id 2: hardware error (overheating)" in s.last_error
-        t = run(s, t, 2.0)
-        assert s.stats()["errors"] >= 2  # retried, still faulted
-        bus.hw_error[2] = 0  # rebooted by a person
-        t = run(s, t, 4.0)
-        assert s.stats()["connected"]
-        assert wait_for(lambda: bus.torque[2] == 1)  # the reconnect switched its torque on again
+        assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, s.last_error
+        assert st["device_faults"] == 1
+        assert st["device_fault"].startswith("Dynamixel id 2: hardware error (overheating)"), st["device_fault"]
+        said = [r.getMessage() for r in caplog.records if "Dynamixel id 2" in r.getMessage()]
+        assert len(said) == 1 and "the other servos go on" in said[0], said
+        assert f"sink {s.name}: " in _status_of(s) and "; device fault: Dynamixel id 2: hardware error" in _status_of(s)
+        sent = {i: len(g) for i, g in bus.goals.items()}
+        t = run(s, t, 0.5)
+        assert wait_for(lambda: all(len(bus.goals[i]) >= sent[i] + 40 for i in (1, 3)))
+        assert bus.torque == {1: 1, 2: 0, 3: 1}  # (no Torque Enable again: a reconnect would send one)
+        bus.hw_error[2] = 0  # rebooted by a person: its torque stays off
+        t = run(s, t, 1.1)
+        assert bus.torque[2] == 0 and s.stats()["reconnects"] == 0
+        assert "id 2: no hardware error now (rebooted)" in s.stats()["device_fault"]
+        assert "mocapd estop --clear" in s.stats()["device_fault"]
+        s.estop("test")
+        t = run(s, t, 0.3)
+        assert wait_for(lambda: set(bus.torque.values()) == {0})
+        s.latch.clear()
+        t = run(s, t, 1.1)
+        assert wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 1})  # the clear enabled every servo
+        assert s.stats()["device_fault"] == "" and s.stats()["device_faults"] == 1
+    finally:
+        s._shutdown(0.1)
+
+
+def _status_of(sink):
+    """What `mocapd status` prints of ``sink`` (its stats through the metrics scrape)."""
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    m = PipelineMetrics(lambda: {"sinks": {sink.name: sink.stats()}})
+    line = [ln for ln in format_status(parse_exposition(generate_latest(m.registry).decode())).splitlines()
+            if ln.startswith(f"sink {sink.name}: ")]
+    assert len(line) == 1
+    return line[0]
+
+
+def test_a_servo_still_in_error_at_an_estop_clear_stays_reported(bus):
+    s = sink_on(bus, status_timeout_ms=200.0)
+    try:
+        t = run(s, 0.0, 0.6)
+        bus.overheat(3)
+        t = run(s, t, 0.6)
+        s.estop("test")
+        t = run(s, t, 0.3)
+        s.latch.clear()
+        t = run(s, t, 1.1)
+        st = s.stats()
+        assert st["connected"] and st["reconnects"] == 0
+        assert st["device_fault"].startswith("Dynamixel id 3: hardware error (overheating)")
+        assert bus.torque == {1: 1, 2: 1, 3: 0}  # (the fake refuses torque on, as the servo does)
     finally:
         s._shutdown(0.1)
 

@@ -310,6 +310,23 @@ def test_a_status_packet_error_on_the_health_read_is_a_fault(err, name, monkeypa
 
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pseudo-terminal")
+def test_the_alert_bit_alone_reports_the_servo_and_faults_nothing(monkeypatch):
+    """The status packet's alert bit (Error bit 7) says the servo's Hardware Error Status is
+    set, whatever the byte read (a series whose register is elsewhere): servo 2 is reported,
+    warned once, and no read raises (the chain goes on)."""
+    bus = ScriptedServoBus([1, 2, 3], lambda k, i: (0x80, 0) if i == 2 else (0, 0))
+    d = dxl_driver(bus, monkeypatch)
+    try:
+        for k in range(3):
+            d.poll_status(0.5 * k)
+        assert list(d.device_faults) == [2] and d.device_fault_reports == 1
+        assert d.device_faults[2].startswith("Dynamixel id 2: hardware error (alert bit set)")
+    finally:
+        d.close()
+        bus.close()
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pseudo-terminal")
 def test_a_reply_that_comes_after_the_wait_is_not_the_answer_to_the_next_read(monkeypatch):
     """Servo 3 always answers 0.3 s late, after the driver has stopped waiting (0.1 s): each read
     finds it silent, and the third read in a row is a fault. Its late reply must be dropped

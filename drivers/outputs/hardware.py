@@ -567,6 +567,11 @@ class Driver:
         # set by read_positions when the device answered nothing at all (no byte on a port where a
         # device would answer): what to check, added to the sink's "no valid position" warning
         self.silence_hint: str | None = None
+        # faults the device reports of a part of the rig while the link goes on (a Dynamixel servo
+        # in hardware error, a Maestro's error register): {key: what}, in the sink's stats as
+        # device_fault while they last; device_fault_reports counts each one found
+        self.device_faults: dict = {}
+        self.device_fault_reports = 0
 
     def validate(self) -> None:
         """Encode min, neutral and max once: limits the wire cannot carry (or would not take as a
@@ -782,6 +787,11 @@ class DynamixelDriver(Driver):
         super().__init__(cfg, config_dir)
         self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
         self._present: dict[int, int] | None = None
+        # servos found in hardware error: id -> (state, bits), state "error" (it still reports
+        # one) or "rebooted" (it reports none now: rebooted, its torque off until an enable);
+        # kept across reconnects (poll_status)
+        self._hw_faults: dict[int, tuple[str, int]] = {}
+        self._recheck: set[int] = set()  # faulted servos an enable sent Torque Enable to since
 
     def _counts(self, commands) -> np.ndarray:
         per_unit = {"deg": 1 / 360.0, "rad": 1 / (2 * math.pi), "turns": 1.0}
@@ -817,6 +827,8 @@ class DynamixelDriver(Driver):
         if hold:
             self.link.write(dynamixel.sync_goal_positions(hold, self.cfg.goal_address))
         self.link.write(dynamixel.sync_torque(self.index.tolist(), True, self.cfg.torque_address))
+        # a servo in hardware error refuses it; one rebooted since takes it: the next health read says
+        self._recheck = set(self._hw_faults)
 
     def safe_off(self):
         """Sync Write Torque Enable = 0, after the queued packets are discarded. The discard may
@@ -905,10 +917,14 @@ class DynamixelDriver(Driver):
         return self.cfg.status_misses * self.cfg.status_period_s + self.status_wait_s(len(self.index))
 
     def poll_status(self, now):
-        """Every ``status_period_s``: Sync Read of Hardware Error Status. A servo reporting a hardware
-        error (it has switched its torque off), or silent for ``status_misses`` reads in a row, is a
-        device fault. Waits for the replies at most :meth:`status_wait_s` (a half-duplex bus),
-        after dropping any late reply to the previous read."""
+        """Every ``status_period_s``: Sync Read of Hardware Error Status. A servo silent for
+        ``status_misses`` reads in a row is a device fault. A servo reporting a hardware error
+        (its register non-zero, or the alert bit of its status) has switched its own torque off:
+        it is reported (:meth:`_hardware_error`) and the others go on being driven on the same
+        connection (a fault reconnected the whole chain, again and again until the servo was
+        rebooted, every other servo re-enabled and ramped each time). Waits for the replies at
+        most :meth:`status_wait_s` (a half-duplex bus), after dropping any late reply to the
+        previous read."""
         period = self.cfg.status_period_s
         if period <= 0 or now < self._next_status:
             return
@@ -927,12 +943,47 @@ class DynamixelDriver(Driver):
             self._misses[i] = 0
             err, data = got[i]
             hw = data[0] if data else 0
-            if hw:
-                raise DeviceIOError(f"Dynamixel id {i}: hardware error ({dynamixel.describe_hardware_error(hw)}); "
-                                    "the servo has switched its torque off: reboot it (power or Reboot instruction)")
+            if hw or err & dynamixel.ALERT:
+                self._hardware_error(i, hw)
+            elif i in self._hw_faults:
+                self._hardware_error_gone(i)
             if err & 0x7F:
                 raise DeviceIOError(f"Dynamixel id {i}: status {dynamixel.describe_status_error(err)} on reading "
                                     f"address {self.cfg.hardware_error_address}")
+
+
+    def _hardware_error(self, i: int, hw: int) -> None:
+        """Servo ``i`` reports hardware error bits ``hw`` (0: only the alert bit): in
+        :attr:`device_faults`, warned once per error (not at every read). mocapd never reboots a
+        servo (its cause, heat or overload, may still be there): once a person has (its power),
+        the next enable (an e-stop clear) switches its torque on with the others."""
+        self._recheck.discard(i)
+        if self._hw_faults.get(i) == ("error", hw):
+            return
+        self._hw_faults[i] = ("error", hw)
+        what = dynamixel.describe_hardware_error(hw) if hw else "alert bit set"
+        self.device_faults[i] = (f"Dynamixel id {i}: hardware error ({what}): its torque is off (the servo's own "
+                                 "protection) until it is rebooted (its power) and enabled again (mocapd estop; "
+                                 "mocapd estop --clear)")
+        self.device_fault_reports += 1
+        log.warning("output %s: %s; the other servos go on", self.cfg.sink_name, self.device_faults[i])
+
+    def _hardware_error_gone(self, i: int) -> None:
+        """Servo ``i``, in hardware error before, reports none now. An enable since (an e-stop
+        clear, a reconnect) switched its torque on: it is back. Else it was rebooted (its torque
+        is off after a reboot), and stays off until an enable: mocapd does not switch a servo
+        on by itself while a person may be at it."""
+        if i in self._recheck:
+            self._recheck.discard(i)
+            del self._hw_faults[i]
+            self.device_faults.pop(i, None)
+            log.info("output %s: Dynamixel id %d: no hardware error now; its torque was switched on with the "
+                     "others", self.cfg.sink_name, i)
+        elif self._hw_faults[i][0] == "error":
+            self._hw_faults[i] = ("rebooted", 0)
+            self.device_faults[i] = (f"Dynamixel id {i}: no hardware error now (rebooted): its torque stays off "
+                                     "until an e-stop clear enables it (mocapd estop; mocapd estop --clear)")
+            log.warning("output %s: %s", self.cfg.sink_name, self.device_faults[i])
 
 
 class _CanDriver(Driver):
