@@ -366,8 +366,10 @@ class OutputConfig(Section):
         "from max_speed at start as a second, on-device speed limit (-1 = not written: other series)")
     counts_per_turn: int = Field(4096, gt=0, description="dynamixel: position counts per turn (X series 4096)")
     status_period_s: float = Field(
-        0.5, ge=0, le=10, description="dynamixel: read every servo's Hardware Error Status this often; a hardware "
-        "error or status_misses silent reads in a row is a device fault (reported, reconnected); 0 = send only")
+        0.5, ge=0, le=10, description="dynamixel: read every servo's Hardware Error Status this often; a servo's "
+        "hardware error is reported (the others go on), status_misses silent reads in a row is a device fault "
+        "(reported, reconnected); maestro: read its error register (Get Errors) this often, set bits reported; "
+        "0 = send only")
     status_timeout_ms: float = Field(10.0, gt=0, le=200, description="dynamixel: wait at least this long for the replies (longer when their wire time is)")
     status_misses: int = Field(3, ge=1, le=100, description="dynamixel: silent reads in a row that make a fault")
     hardware_error_address: int = Field(
@@ -480,7 +482,7 @@ _HW_KEYS = ("port", "baudrate", "channels", "queue", "rate_hz", "hold_s", "watch
             "ease_fraction", "estop_input", "estop_input_mode")
 _CAN_KEYS = _HW_KEYS + ("interface",)
 OUTPUT_KEYS: dict[str, tuple[str, ...]] = {
-    "maestro": _HW_KEYS + ("protocol", "device_number"),
+    "maestro": _HW_KEYS + ("protocol", "device_number", "status_period_s"),
     "ssc32": _HW_KEYS + ("group_time_ms",),
     "dynamixel": _HW_KEYS + ("goal_address", "torque_address", "profile_velocity_address", "counts_per_turn",
                              "status_period_s", "status_timeout_ms", "status_misses", "hardware_error_address"),

@@ -158,7 +158,7 @@ def test_a_link_slower_than_the_ticks_skips_them_and_sends_each_newest_target_be
         assert s.connected and st["errors"] == 0, st["last_error"]
         assert st["commands_sent"] + st["ticks_skipped_backlog"] == 250
         assert 100 <= st["ticks_skipped_backlog"] <= 150 and len(sent) == st["commands_sent"]
-        frames = 8
+        frames = 8 + len(maestro.get_errors())  # (a frame with the Get Errors it carries every 0.5 s)
         assert max(dev.queued_at_write) <= frames
         dev.run_dry()
         got = maestro_frames(bytes(dev.received))

@@ -763,10 +763,10 @@ def test_spy_url_hexdumps_the_wire_of_a_tty(tmp_path):
         assert s.connected, s.last_error
         s.driver.close()
         got, end = b"", time.monotonic() + 2.0
-        while len(got) < 10 and time.monotonic() < end:  # Set Speed, Get Position, the target (a pty may split them)
-            if select.select([master], [], [], 0.1)[0]:
+        while len(got) < 11 and time.monotonic() < end:  # Set Speed, Get Position, the target and Get
+            if select.select([master], [], [], 0.1)[0]:  # Errors behind it (a pty may split them)
                 got += os.read(master, 64)
-        assert got == bytes.fromhex("87 02 01 00 90 02 84 02 70 2E")  # the device end got it (nothing answered)
+        assert got == bytes.fromhex("87 02 01 00 90 02 84 02 70 2E A1")  # the device end got it (nothing answered)
     finally:
         os.close(master)
         os.close(slave)

@@ -21,6 +21,16 @@ def test_maestro_vectors():
     assert maestro.us_to_quarter([1500.0])[0] == 6000
 
 
+def test_maestro_get_errors():
+    """User's guide, "Serial Servo Commands": Get Errors is compact 0xA1, Pololu 0xAA, device
+    number, 0x21; the reply's bits (section "Errors") by name."""
+    assert maestro.get_errors() == h("A1") and maestro.get_errors("mini_multi") == h("A1")
+    assert maestro.get_errors("pololu", 12) == h("AA 0C 21")
+    assert maestro.describe_errors(0x0001) == "serial signal error"
+    assert maestro.describe_errors(0x0024) == "serial RX buffer full, serial timeout error"
+    assert maestro.describe_errors(0x0100 | 0x8000) == "script program counter error, error bit 15"
+
+
 def test_maestro_frame_forms():
     ch, q = [4, 3, 7], [6000, 0, 4000]
     assert maestro.encode_targets("compact", ch, q) == h("84 03 00 00") + h("84 04 70 2E") + h("84 07 20 1F")

@@ -212,7 +212,9 @@ def test_a_dynamixel_chain_that_answers_nothing_is_named_with_what_to_check(dxl,
 class FakeMaestro(threading.Thread):
     """A Maestro on a pseudo-terminal (compact protocol): Set Target (84), Set Speed (87), and
     Get Position (90 ch) answered with the channel's position, low byte first, in quarter-us
-    (0: no pulses). ``reply`` can replace the answer's bytes (a partial or garbled reply)."""
+    (0: no pulses). ``reply`` can replace the answer's bytes (a partial or garbled reply).
+    Get Errors (A1) is answered with ``errors`` (the error register), low byte first, which the
+    read clears, ``errors_delay`` seconds later (None: never answered)."""
 
     def __init__(self, positions_us):
         super().__init__(daemon=True)
@@ -221,6 +223,9 @@ class FakeMaestro(threading.Thread):
         self.q = {ch: int(us * 4) for ch, us in positions_us.items()}
         self.targets: list[tuple[int, float]] = []
         self.reply = None
+        self.errors = 0
+        self.error_reads = 0
+        self.errors_delay: float | None = 0.0
         self._halt = threading.Event()
         self.start()
 
@@ -234,7 +239,7 @@ class FakeMaestro(threading.Thread):
             except OSError:
                 return
             while buf:
-                n = {0x84: 4, 0x87: 4, 0x90: 2}.get(buf[0])
+                n = {0x84: 4, 0x87: 4, 0x90: 2, 0xA1: 1}.get(buf[0])
                 if n is None:
                     buf = buf[1:]
                     continue
@@ -247,6 +252,13 @@ class FakeMaestro(threading.Thread):
                 elif cmd[0] == 0x90:
                     out = struct.pack("<H", self.q.get(cmd[1], 0))
                     os.write(self.master, out if self.reply is None else self.reply(cmd[1], out))
+                elif cmd[0] == 0xA1:
+                    self.error_reads += 1
+                    out, self.errors = struct.pack("<H", self.errors), 0
+                    if self.errors_delay == 0:
+                        os.write(self.master, out)
+                    elif self.errors_delay is not None:
+                        threading.Timer(self.errors_delay, os.write, (self.master, out)).start()
 
     def close(self):
         self._halt.set()
@@ -344,6 +356,103 @@ def test_a_maestro_that_ignores_the_pololu_protocol_s_device_number_is_named(cap
         s.driver.close()
         os.close(master)
         os.close(slave)
+
+
+def tick_until(s, t, cond, dt=0.02, limit=200):
+    """Ticks of ``s`` tracking BENT from ``t`` until ``cond()`` (at most ``limit``); the time next.
+    (The sink's clock is simulated; the fake answers from its thread: a little real time a tick.)"""
+    for _ in range(limit):
+        if cond():
+            return t
+        s.submit(BENT)
+        s._tick(t)
+        t += dt
+        time.sleep(0.002)
+    assert cond()
+    return t
+
+
+@needs_pty
+def test_a_maestro_s_error_register_is_read_and_its_bits_are_named(caplog):
+    """The Maestro's error register was never read: a wrong baud rate, an overrun or a command it
+    could not parse went unseen. It is read (Get Errors, A1) at the connection and every
+    status_period_s; set bits are named in the sink's device_fault while the reads find them,
+    counted in device_faults, warned of the first time each is seen, and nothing reconnects."""
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    m.errors = 1 << 1 | 1 << 4  # from before the connection: overrun, protocol
+    s = maestro_sink(m.port)
+    try:
+        with caplog.at_level(logging.WARNING):
+            t = tick_until(s, 0.0, lambda: s.stats()["device_fault"] != "")
+        st = s.stats()
+        assert st["device_fault"] == "Maestro errors 0x0012: serial overrun error, serial protocol error"
+        assert st["device_faults"] == 1 and st["connected"] and st["errors"] == 0 and m.errors == 0
+        (said,) = [r.getMessage() for r in caplog.records if "Maestro reports" in r.getMessage()]
+        assert "serial overrun error, serial protocol error" in said and "device_number" in said
+        t = tick_until(s, t, lambda: m.error_reads >= 2 and s.stats()["device_fault"] == "")
+        assert t < 0.5 + 0.2  # the second read at status_period_s (0.5 s), the register clear
+        m.errors = 1 << 2
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            t = tick_until(s, t, lambda: s.stats()["device_fault"] != "")
+        assert s.stats()["device_fault"] == "Maestro errors 0x0004: serial RX buffer full"
+        assert s.stats()["device_faults"] == 2 and "rate_hz" in caplog.text
+        m.errors = 1 << 2  # the same bit again: counted, at debug
+        caplog.clear()
+        with caplog.at_level(logging.WARNING):
+            t = tick_until(s, t, lambda: s.stats()["device_faults"] == 3)
+        assert "Maestro reports" not in caplog.text
+        assert s.stats()["reconnects"] == 0 and m.error_reads <= t / 0.5 + 1
+    finally:
+        s.driver.close()
+        m.close()
+
+
+@needs_pty
+def test_a_maestro_that_answers_no_get_errors_goes_on_commanded(caplog):
+    """A Maestro on a TX-only wire never answers: said once (info), no fault, targets go on."""
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    m.errors_delay = None
+    s = maestro_sink(m.port)
+    try:
+        with caplog.at_level(logging.INFO):
+            t = tick_until(s, 0.0, lambda: m.error_reads >= 3)
+        assert caplog.text.count("did not answer Get Errors") == 1 and "status_period_s = 0" in caplog.text
+        st = s.stats()
+        assert st["connected"] and st["errors"] == 0 and st["device_fault"] == "" and st["commands_sent"] >= t / 0.02 - 2
+    finally:
+        s.driver.close()
+        m.close()
+
+
+@needs_pty
+def test_a_get_errors_reply_still_on_its_way_is_not_read_as_a_position(caplog):
+    """The e-stop clear reads positions while the last Get Errors' reply is still on its way: the
+    position read drops what came before its request, so the report was lost, and a reply
+    landing after that drop was read as channel 1's position (0x0100, script program counter
+    error: 00 01 = 256 quarter-us, a position the wire takes). The reply is waited for first:
+    the error is reported, and the channels read limp (the safe-off's no pulses), as they are."""
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    s = maestro_sink(m.port)
+    try:
+        t = tick_until(s, 0.0, lambda: m.error_reads >= 1)
+        m.errors, m.errors_delay = 1 << 8, 0.3
+        t = tick_until(s, t, lambda: m.error_reads >= 2, limit=40)  # the next read, with a tick's frame
+        s.latch.trip("test")
+        s._tick(t)
+        assert wait_for(lambda: m.q == {1: 0, 2: 0})  # the safe-off reached it: no pulses
+        with caplog.at_level(logging.INFO):
+            s.latch.clear()
+            s.submit(BENT)
+            s._tick(t + 0.02)
+        assert s.stats()["positions_read"] == 0, s.stats()
+        assert [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING
+                and "no valid position" in r.getMessage()] == []
+        assert "ch0, ch1 limp" in caplog.text
+        assert s.stats()["device_fault"] == "Maestro errors 0x0100: script program counter error"
+    finally:
+        s.driver.close()
+        m.close()
 
 
 @needs_pty

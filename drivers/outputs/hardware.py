@@ -678,7 +678,102 @@ class Driver:
 
 
 class MaestroDriver(Driver):
+    """Targets per channel; with ``status_period_s`` > 0 the Maestro's error register is read
+    (Get Errors) at each connection and that often (:meth:`poll_status`)."""
+
     kind = "maestro"
+
+    def __init__(self, cfg, config_dir=None):
+        super().__init__(cfg, config_dir)
+        self._errors_seen = 0  # the error bits reported so far (each warned of the first time)
+        self._errors_silent_said = False
+        self._reset_errors()
+
+    def _reset_errors(self) -> None:
+        self._errors_due: float | None = None  # sink time of the next Get Errors (None: at the next poll)
+        self._errors_asked: float | None = None  # sink time of the one whose reply is awaited
+        self._errors_buf = b""
+
+    def open(self):
+        super().open()
+        self._reset_errors()
+
+    def _errors_period(self) -> float:
+        if self.link.loopback:  # (loop:// hands back the request itself)
+            return 0.0
+        return float(getattr(self.cfg, "status_period_s", 0.0))
+
+    def send(self, commands, now):
+        """The tick's frame, and behind it, every ``status_period_s`` (and with the first frame of
+        a connection), Get Errors: one write, admitted as one by :class:`LatestWins` (a request
+        written apart went out behind a backlog the frames wait for). Its reply is not waited
+        for: :meth:`poll_status` reads it at a later tick, so a tick waits for nothing."""
+        frame = self.encode(commands)
+        period = self._errors_period()
+        ask = period > 0 and self._errors_asked is None and (self._errors_due is None or now >= self._errors_due)
+        if ask:
+            self.link.read_available()  # (a reply later than its wait: stale, not this one's)
+            frame += maestro.get_errors(self.cfg.protocol or "compact", self.cfg.device_number)
+        if not self.backlog.admit(len(frame), now):
+            return False
+        self.link.write(frame)
+        if ask:
+            self._errors_asked, self._errors_due = now, now + period
+        return True
+
+    def poll_status(self, now):
+        """The reply to the last Get Errors (:meth:`send`), when it is in: what the Maestro sends
+        back is only ever the replies asked for, so the next two bytes are the error
+        register's. Set bits are reported (:meth:`_errors_reply`), never a fault: reconnecting
+        clears none of them. A reply not in ``status_period_s`` after its request: the Maestro
+        answers nothing (a TX-only wire, or its USB port in a UART serial mode), said once."""
+        period = self._errors_period()
+        if period <= 0:
+            return
+        if self._errors_asked is not None:
+            self._errors_buf += self.link.read_available()
+            if len(self._errors_buf) >= 2:
+                self._errors_reply(self._errors_buf[:2])
+                self._errors_asked, self._errors_buf = None, b""
+            elif now - self._errors_asked >= period:
+                self._errors_asked, self._errors_buf = None, b""
+                if not self._errors_silent_said:
+                    self._errors_silent_said = True
+                    log.info("output %s: the Maestro did not answer Get Errors (no reply wire, or its USB port in a "
+                             "UART serial mode?): its error register is not known; status_period_s = 0 stops "
+                             "asking", self.cfg.sink_name)
+
+    def _await_errors_reply(self) -> None:
+        """A Get Errors whose reply has not been read yet: wait for it (before a position read,
+        whose reply would otherwise begin with its two bytes)."""
+        if self._errors_asked is None:
+            return
+        end = time.monotonic() + 1.5 * 4 * 10 / self.baudrate + REPLY_LATENCY_S
+        while len(self._errors_buf) < 2:
+            late = time.monotonic() >= end
+            self._errors_buf += self.link.read_available()
+            if late:
+                break
+            time.sleep(0.0002)
+        if len(self._errors_buf) >= 2:
+            self._errors_reply(self._errors_buf[:2])
+        self._errors_asked, self._errors_buf = None, b""
+
+    def _errors_reply(self, reply: bytes) -> None:
+        """The error register (low byte first; the read cleared it): each set bit by name in
+        :attr:`device_faults` until a read finds none, counted, and warned of the first time
+        it is seen (its repeats at debug)."""
+        bits = reply[0] | reply[1] << 8
+        if not bits:
+            self.device_faults.pop("errors", None)
+            return
+        what = maestro.describe_errors(bits)
+        self.device_faults["errors"] = f"Maestro errors 0x{bits:04x}: {what}"
+        self.device_fault_reports += 1
+        new, self._errors_seen = bits & ~self._errors_seen, self._errors_seen | bits
+        hints = "; ".join(dict.fromkeys(h for b, h in MAESTRO_ERROR_HINTS.items() if bits >> b & 1))
+        log.log(logging.WARNING if new else logging.DEBUG, "output %s: the Maestro reports %s (its error register "
+                "0x%04x, cleared by the read)%s", self.cfg.sink_name, what, bits, f": {hints}" if hints else "")
 
     def encode(self, commands):
         q = maestro.us_to_quarter(commands)
@@ -710,6 +805,7 @@ class MaestroDriver(Driver):
         (which bytes belong to which channel is then unknown)."""
         if self.link.loopback:  # no device answers on loop://: a kind without feedback there
             return None
+        self._await_errors_reply()
         proto = self.cfg.protocol or "compact"
         ask = b"".join(maestro.get_position(int(c), proto, self.cfg.device_number) for c in self.index)
         n = 2 * len(self.index)
@@ -737,6 +833,19 @@ class MaestroDriver(Driver):
         zeros = np.zeros(len(self.channels), dtype=np.int64)
         self.link.write(maestro.encode_targets(self.cfg.protocol or "compact", self.index, zeros,
                                                self.cfg.device_number))
+
+
+# what to check per Maestro error bit (user's guide, "Errors")
+MAESTRO_ERROR_HINTS = {
+    0: "signal error: a byte's stop bit was not where expected (baudrate differs from the Maestro's, or wiring)",
+    1: "overrun: the Maestro's UART lost bytes",
+    2: "RX buffer full: bytes lost (commands sent faster than it takes them: rate_hz, channels, baudrate)",
+    3: "CRC error: the Maestro has CRC enabled (Serial Settings), mocapd sends no CRC byte: packets ignored",
+    4: "protocol error: a command it could not parse (a wrong protocol or device_number, or one cut short by "
+       "an e-stop's discard)",
+    5: "timeout: no valid command for the Maestro's serial timeout (Serial Settings)",
+    6: "script error: the Maestro's script", 7: "script error: the Maestro's script",
+    8: "script error: the Maestro's script"}
 
 
 MAESTRO_SILENT = ("the Maestro answered nothing: in a UART serial mode it ignores its USB command port (set "

@@ -15,7 +15,12 @@ SET_TARGET = 0x84
 SET_SPEED = 0x87
 SET_MULTIPLE_TARGETS = 0x9F  # Mini Maestro 12/18/24 only
 GET_POSITION = 0x90  # reply: position low 8 bits, high 8 bits (quarter-us; 0 = no pulses)
+GET_ERRORS = 0xA1  # reply: the error register, low 8 bits then high 8 bits; reading it clears it
 POLOLU_START = 0xAA
+# the error register's bits (user's guide, "Errors")
+ERROR_BITS = {0: "serial signal error", 1: "serial overrun error", 2: "serial RX buffer full",
+              3: "serial CRC error", 4: "serial protocol error", 5: "serial timeout error",
+              6: "script stack error", 7: "script call stack error", 8: "script program counter error"}
 MAX_QUARTER_US = 0x3FFF  # 14 bits
 MIN_QUARTER_US = 256  # 64 us: the smallest pulse a channel's Min setting takes; a position target is never 0
 
@@ -59,6 +64,18 @@ def get_position(channel: int, protocol: str = "compact", device: int = 12) -> b
     if protocol == "pololu":
         return bytes([POLOLU_START, device & 0x7F, GET_POSITION & 0x7F, _chan(channel)])
     return bytes([GET_POSITION, _chan(channel)])
+
+
+def get_errors(protocol: str = "compact", device: int = 12) -> bytes:
+    """Get Errors (compact ``A1``; Pololu ``AA dev 21``; mini_multi is a compact-protocol form)."""
+    if protocol == "pololu":
+        return bytes([POLOLU_START, device & 0x7F, GET_ERRORS & 0x7F])
+    return bytes([GET_ERRORS])
+
+
+def describe_errors(bits: int) -> str:
+    """The names of the error register's set bits (an unknown one by its number)."""
+    return ", ".join(ERROR_BITS.get(b, f"error bit {b}") for b in range(16) if bits >> b & 1)
 
 
 def set_multiple_targets(first_channel: int, quarter_us: Sequence[int]) -> bytes:
