@@ -235,8 +235,10 @@ CHANNEL_INDEX_RANGE: dict[str, tuple[int, int, str]] = {
     "maestro": (0, 127, "Maestro channel (a 7-bit data byte; boards have 6 to 24 channels)"),
     "ssc32": (0, 31, "SSC-32 channel"),
     "dynamixel": (0, 252, "Dynamixel id (253 is reserved, 254 the broadcast id)"),
-    "odrive": (0, 63, "ODrive CAN Simple node id (6 bits)"),
-    "cubemars": (0, 0x7FF, "CubeMars motor id (the 11-bit standard CAN id)"),
+    "odrive": (0, 62, "ODrive CAN Simple node id (6 bits; 63 = 0x3F is the \"unaddressed\" id of firmware 0.6 "
+               "and later, which nodes without an id of their own take: it is no one node's)"),
+    "cubemars": (1, 255, "CubeMars motor id (a motor's MIT reply carries its id in one byte, so a larger id never "
+                 "matches a reply; 0 is the replies' master id)"),
 }
 
 

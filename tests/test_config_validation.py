@@ -163,8 +163,10 @@ def test_missing_or_unreadable_calibration_is_refused(tmp_path, monkeypatch):
     ("maestro", "us", 0, 128),
     ("ssc32", "us", 31, 32),
     ("dynamixel", "deg", 252, 254),  # 254 = the broadcast id
-    ("odrive", "turns", 63, 200),  # CAN Simple: 6-bit node id
-    ("cubemars", "rad", 0x7FF, 0x800),  # the 11-bit standard id
+    ("odrive", "turns", 62, 200),  # CAN Simple: 6-bit node id
+    ("odrive", "turns", 62, 63),  # 0x3F: firmware 0.6's "unaddressed" node id
+    ("cubemars", "rad", 255, 256),  # the reply carries the motor id in one byte
+    ("cubemars", "rad", 1, 0),  # 0: the replies' master id
 ])
 def test_channel_index_must_fit_the_kinds_wire(tmp_path, kind, unit, good, bad):
     head = CAMERA + f'[[outputs]]\nkind = "{kind}"\nport = "loop://"\n' + (
@@ -174,6 +176,18 @@ def test_channel_index_must_fit_the_kinds_wire(tmp_path, kind, unit, good, bad):
     ((line, k, msg),) = problems(write(tmp_path, head + channel(bad, unit, lo, hi)))
     n = head.count("\n")
     assert (line, k) == (n + 3, "outputs[0].channels[0].index") and f"{bad} is out of" in msg
+    if kind == "cubemars":  # (why: a motor whose replies can never be matched to it)
+        assert ("one byte" if bad > 255 else "master id") in msg, msg
+    if bad == 63:
+        assert "unaddressed" in msg and "0.6" in msg, msg
+    # built directly (no config file), the driver refuses it too
+    cfg = OutputConfig(kind=kind, port="loop://", interface="virtual" if kind in ("odrive", "cubemars") else None,
+                       channels=[config_mod.ChannelConfig(name="a", index=bad, joint="l_elbow", unit=unit,
+                                                          neutral=(lo + hi) / 2, min=lo, max=hi, max_speed=1.0)])
+    from mocapd.drivers.outputs.hardware import make_driver
+
+    with pytest.raises(ConfigError, match=f"channel 'a' index = {bad} is out of"):
+        make_driver(cfg)
     # a TOML float that is a whole number is an index too
     ((_line, k, _msg),) = problems(write(tmp_path, head + channel(bad, unit, lo, hi).replace(f"index = {bad}\n",
                                                                                            f"index = {bad}.0\n")))

@@ -627,7 +627,7 @@ def test_limits_the_wire_cannot_carry_are_config_errors(kind, update):
     chans = channels(kind, 1)
     chans = [chans[0].model_copy(update=update)]
     cfg = OutputConfig(kind=kind, port="loop://" if kind != "odrive" else "v", interface="virtual", channels=chans)
-    with pytest.raises(ConfigError, match="cannot be sent|is outside"):
+    with pytest.raises(ConfigError, match="cannot be sent|is outside|index = .* is out of"):
         build_sinks([cfg])
 
 

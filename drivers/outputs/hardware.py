@@ -576,8 +576,13 @@ class Driver:
     def validate(self) -> None:
         """Encode min, neutral and max once: limits the wire cannot carry (or would not take as a
         position: :func:`~mocapd.daemon.config.command_range`) are a ConfigError now, not later."""
-        from mocapd.daemon.config import command_range
+        from mocapd.daemon.config import CHANNEL_INDEX_RANGE, command_range
 
+        lo, hi, what = CHANNEL_INDEX_RANGE.get(self.kind, (-math.inf, math.inf, ""))
+        for c in self.channels:  # (a config file's are refused at load, by the same table)
+            if not lo <= c.index <= hi:
+                raise ConfigError(f"output {self.cfg.sink_name}: channel {c.name!r} index = {c.index} is out of "
+                                  f"{lo}..{hi}: a {self.kind} channel index is the {what}")
         for c in self.channels:
             r = command_range(self.kind, c.unit, getattr(self.cfg, "counts_per_turn", 0))
             for attr in ("min", "neutral", "max") if r is not None else ():
