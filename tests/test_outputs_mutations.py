@@ -296,14 +296,22 @@ def test_a_servo_that_answers_between_silences_is_not_counted_silent_in_a_row(mo
 def test_a_status_packet_error_on_the_health_read_is_a_fault(err, name, monkeypatch):
     """A servo that answers the Hardware Error Status read with an error in its status packet
     (Protocol 2.0 Error field: 7 access error, e.g. a series without address 70) has not told
-    us its health: a device fault, not a healthy servo."""
+    us its health: no reading, as a silent read, and status_misses of them in a row is a device
+    fault naming the error (one such reply, a CRC error of a noisy bus, reconnected the whole
+    chain at once); a faulted servo's error reply does not say it has recovered."""
     from mocapd.daemon.errors import DeviceIOError
 
-    bus = ScriptedServoBus([1, 2, 3], lambda k, i: (err, 0) if i == 2 else (0, 0))
-    d = dxl_driver(bus, monkeypatch)
+    bus = ScriptedServoBus([1, 2, 3], lambda k, i: (0x80, 4) if i == 2 and k == 0 else (err, 0) if i == 2
+                           else (0, 0))
+    d = dxl_driver(bus, monkeypatch, status_misses=3)
     try:
-        with pytest.raises(DeviceIOError, match=f"id 2: status {name}"):
-            d.poll_status(0.0)
+        d.poll_status(0.0)  # servo 2 overheated (alert, bit 2)
+        assert d.device_faults[2].startswith("Dynamixel id 2: hardware error (overheating)")
+        d.poll_status(0.5)
+        d.poll_status(1.0)
+        assert d._misses[2] == 2 and d.device_faults[2].startswith("Dynamixel id 2: hardware error")
+        with pytest.raises(DeviceIOError, match=f"id 2: status {name} on reading address 70, 3 reads in a row"):
+            d.poll_status(1.5)
     finally:
         d.close()
         bus.close()

@@ -1047,23 +1047,27 @@ class DynamixelDriver(Driver):
         # (whatever came late after the last read is stale: dropped, not this read's answer)
         got = self._sync_read(self.cfg.hardware_error_address, 1)
         for i in ids:
-            if i not in got:
+            err, data = got.get(i, (0, b""))
+            if i not in got or err & 0x7F or not data:
+                # silent, or a reply that is no reading (an error in its status packet, a CRC
+                # error of a noisy bus among them: one reconnected the whole chain at once): a
+                # miss, and status_misses of them in a row a fault
                 self._misses[i] += 1
-                if self._misses[i] >= self.cfg.status_misses:
-                    raise DeviceIOError(f"Dynamixel id {i}: no status reply to {self._misses[i]} reads in a row "
-                                        "(id, baud rate, wiring or power; a servo whose Status Return Level is 0 "
-                                        "answers no read: status_period_s = 0 stops these reads)")
-                continue
+                if self._misses[i] < self.cfg.status_misses:
+                    continue
+                if i in got:
+                    raise DeviceIOError(f"Dynamixel id {i}: status {dynamixel.describe_status_error(err) or 'without data'}"
+                                        f" on reading address {self.cfg.hardware_error_address}, {self._misses[i]} "
+                                        "reads in a row (a series without the register there: hardware_error_address)")
+                raise DeviceIOError(f"Dynamixel id {i}: no status reply to {self._misses[i]} reads in a row "
+                                    "(id, baud rate, wiring or power; a servo whose Status Return Level is 0 "
+                                    "answers no read: status_period_s = 0 stops these reads)")
             self._misses[i] = 0
-            err, data = got[i]
-            hw = data[0] if data else 0
+            hw = data[0]
             if hw or err & dynamixel.ALERT:
                 self._hardware_error(i, hw)
             elif i in self._hw_faults:
                 self._hardware_error_gone(i)
-            if err & 0x7F:
-                raise DeviceIOError(f"Dynamixel id {i}: status {dynamixel.describe_status_error(err)} on reading "
-                                    f"address {self.cfg.hardware_error_address}")
 
 
     def _hardware_error(self, i: int, hw: int) -> None:
