@@ -369,8 +369,8 @@ class OutputConfig(Section):
     counts_per_turn: int = Field(4096, gt=0, description="dynamixel: position counts per turn (X series 4096)")
     status_period_s: float = Field(
         0.5, ge=0, le=10, description="dynamixel: read every servo's Hardware Error Status this often; a servo's "
-        "hardware error is reported (the others go on), status_misses silent reads in a row is a device fault "
-        "(reported, reconnected); maestro: read its error register (Get Errors) this often, set bits reported; "
+        "hardware error, or status_misses silent reads in a row, is reported (the others go on), every servo "
+        "silent is a device fault (reported, reconnected); maestro: read its error register (Get Errors) this often, set bits reported; "
         "0 = send only")
     status_timeout_ms: float = Field(10.0, gt=0, le=200, description="dynamixel: wait at least this long for the replies (longer when their wire time is)")
     status_misses: int = Field(3, ge=1, le=100, description="dynamixel: silent reads in a row that make a fault")

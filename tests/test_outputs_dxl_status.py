@@ -252,18 +252,46 @@ def test_a_servo_still_in_error_at_an_estop_clear_stays_reported(bus):
         s._shutdown(0.1)
 
 
-def test_a_silent_servo_is_a_fault_after_status_misses_reads(bus):
-    """... and the fault names what to check, a Status Return Level of 0 too (such a servo answers
-    no read: every status read faulted and reconnected the chain, for ever) with the key that
-    stops the reads."""
+def test_a_silent_servo_is_reported_after_status_misses_reads_and_the_others_go_on(bus, caplog):
+    """... named with what to check, a Status Return Level of 0 too (such a servo answers no
+    read) with the key that stops the reads. One silent servo reconnected the whole chain every
+    1.5 s to 5 s, for as long as it was silent, each time re-enabling and ramping the others:
+    now it is the sink's device_fault and the others go on. When it answers again (its power
+    back: its torque is off) the chain is enabled again, by one reconnect."""
     bus.silent.add(3)
     s = sink_on(bus, status_misses=3)
     try:
-        run(s, 0.0, 0.9)  # reads at 0 and 0.5: two misses
-        assert s.stats()["errors"] == 0
-        run(s, 0.9, 0.3)  # the third
-        assert "Dynamixel id 3: no status reply to 3 reads in a row" in s.last_error
-        assert "Status Return Level" in s.last_error and "status_period_s = 0" in s.last_error
+        t = run(s, 0.0, 0.9)  # reads at 0 and 0.5: two misses
+        assert s.stats()["device_fault"] == "" and s.stats()["errors"] == 0
+        with caplog.at_level("WARNING"):
+            t = run(s, t, 1.6)  # the third, and more
+        st = s.stats()
+        assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, s.last_error
+        assert st["device_fault"].startswith("Dynamixel id 3: no status reply to 3 reads in a row")
+        assert "Status Return Level" in st["device_fault"] and "status_period_s = 0" in st["device_fault"]
+        assert st["device_faults"] == 1
+        assert len([r for r in caplog.records if "id 3: no status reply" in r.getMessage()]) == 1
+        sent = len(bus.goals[1])
+        t = run(s, t, 0.3)
+        assert wait_for(lambda: len(bus.goals[1]) >= sent + 25)
+        bus.silent.clear()
+        bus.torque[3] = 0  # (its power back)
+        t = run(s, t, 1.2)
+        st = s.stats()
+        assert st["connected"] and st["reconnects"] == 1 and "id 3 answers again" in s.last_error
+        assert st["device_fault"] == "" and wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 1})
+    finally:
+        s._shutdown(0.1)
+
+
+def test_a_chain_of_which_no_servo_answers_is_a_fault(bus):
+    bus.silent.update({1, 2, 3})
+    s = sink_on(bus, status_misses=3)
+    try:
+        run(s, 0.0, 1.05)  # the third read at 1.0 s
+        assert not s.stats()["connected"] and s.stats()["errors"] >= 1
+        assert "no servo answered 3 status reads in a row" in s.last_error
+        assert "baud rate" in s.last_error and "Status Return Level" in s.last_error
     finally:
         s._shutdown(0.1)
 
@@ -272,8 +300,9 @@ def test_a_servo_that_stays_silent_is_retried_with_a_growing_backoff(bus):
     """The back-off reset after 1 s of sending, but a silent servo takes 3 x 0.5 s to be
     found, so the reset always won: retried every 0.1 s for ever, its torque switched on
     again each time (audit). A connection now counts as healthy only after running clean
-    for longer than its driver needs to find the fault."""
-    bus.silent.add(3)
+    for longer than its driver needs to find the fault. (A chain silent as a whole: one
+    silent servo of several is reported, the others go on.)"""
+    bus.silent.update({1, 2, 3})
     s = sink_on(bus, status_misses=3)
     waits = []
     orig = s._lost

@@ -278,14 +278,17 @@ def test_a_servo_that_answers_between_silences_is_not_counted_silent_in_a_row(mo
     silent, answers, silent, silent: no fault; then one more silent read is the third in a row."""
     from mocapd.daemon.errors import DeviceIOError
 
-    bus = ScriptedServoBus([1, 2, 3], lambda k, i: None if i == 3 and k in (0, 1, 3, 4, 5) else (0, 0))
+    bus = ScriptedServoBus([1, 2, 3], lambda k, i: None if i in (3, 1) and k in (0, 1, 3, 4, 5) else (0, 0))
     d = dxl_driver(bus, monkeypatch, status_misses=3)
     try:
         for k in range(5):
             d.poll_status(0.5 * k)
-        assert d._misses[3] == 2 and d._misses[1] == d._misses[2] == 0
-        with pytest.raises(DeviceIOError, match="id 3: no status reply to 3 reads in a row"):
-            d.poll_status(2.5)
+        assert d._misses[3] == 2 and d._misses[2] == 0 and d.device_faults == {}
+        d.poll_status(2.5)  # (two of the three: reported, the chain goes on)
+        assert [k for k in d.device_faults] == [("silent", 1), ("silent", 3)]
+        assert d.device_faults[("silent", 3)].startswith("Dynamixel id 3: no status reply to 3 reads in a row")
+        with pytest.raises(DeviceIOError, match="id 1 answers again"):
+            d.poll_status(3.0)
     finally:
         d.close()
         bus.close()
@@ -296,11 +299,10 @@ def test_a_servo_that_answers_between_silences_is_not_counted_silent_in_a_row(mo
 def test_a_status_packet_error_on_the_health_read_is_a_fault(err, name, monkeypatch):
     """A servo that answers the Hardware Error Status read with an error in its status packet
     (Protocol 2.0 Error field: 7 access error, e.g. a series without address 70) has not told
-    us its health: no reading, as a silent read, and status_misses of them in a row is a device
-    fault naming the error (one such reply, a CRC error of a noisy bus, reconnected the whole
-    chain at once); a faulted servo's error reply does not say it has recovered."""
-    from mocapd.daemon.errors import DeviceIOError
-
+    us its health: no reading, as a silent read, and status_misses of them in a row is the
+    servo reported silent, naming the error (one such reply, a CRC error of a noisy bus,
+    reconnected the whole chain at once); a faulted servo's error reply does not say it has
+    recovered."""
     bus = ScriptedServoBus([1, 2, 3], lambda k, i: (0x80, 4) if i == 2 and k == 0 else (err, 0) if i == 2
                            else (0, 0))
     d = dxl_driver(bus, monkeypatch, status_misses=3)
@@ -310,8 +312,10 @@ def test_a_status_packet_error_on_the_health_read_is_a_fault(err, name, monkeypa
         d.poll_status(0.5)
         d.poll_status(1.0)
         assert d._misses[2] == 2 and d.device_faults[2].startswith("Dynamixel id 2: hardware error")
-        with pytest.raises(DeviceIOError, match=f"id 2: status {name} on reading address 70, 3 reads in a row"):
-            d.poll_status(1.5)
+        d.poll_status(1.5)
+        assert d.device_faults[("silent", 2)].startswith(f"Dynamixel id 2: status {name} on reading address 70, "
+                                                         "3 reads in a row")
+        assert d.device_faults[2].startswith("Dynamixel id 2: hardware error")  # (not known to be gone)
     finally:
         d.close()
         bus.close()
@@ -337,12 +341,10 @@ def test_the_alert_bit_alone_reports_the_servo_and_faults_nothing(monkeypatch):
 @pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pseudo-terminal")
 def test_a_reply_that_comes_after_the_wait_is_not_the_answer_to_the_next_read(monkeypatch):
     """Servo 3 always answers 0.3 s late, after the driver has stopped waiting (0.1 s): each read
-    finds it silent, and the third read in a row is a fault. Its late reply must be dropped
+    finds it silent, and the third read in a row reports it. Its late reply must be dropped
     before the next read, not taken as that read's answer (docs/outputs.md). (On the chain's
     simulated clock: the late reply is in the port's input queue 0.2 s before the next read,
     however late a loaded machine runs the test; servos 1 and 2 always within the wait.)"""
-    from mocapd.daemon.errors import DeviceIOError
-
     bus = ScriptedServoBus([1, 2, 3], lambda k, i: (0, 0, 0.3) if i == 3 else (0, 0))
     d = dxl_driver(bus, monkeypatch, status_timeout_ms=100.0, status_misses=3)
     try:
@@ -350,8 +352,8 @@ def test_a_reply_that_comes_after_the_wait_is_not_the_answer_to_the_next_read(mo
             d.poll_status(0.5 * k)
             bus.sleep(0.5)  # the late reply is in the buffer before the next read
         assert d._misses[3] == 2 and d._misses[1] == 0
-        with pytest.raises(DeviceIOError, match="id 3: no status reply to 3 reads in a row"):
-            d.poll_status(1.0)
+        d.poll_status(1.0)
+        assert d.device_faults[("silent", 3)].startswith("Dynamixel id 3: no status reply to 3 reads in a row")
         assert bus.sync_reads == 3
     finally:
         d.close()

@@ -1046,28 +1046,56 @@ class DynamixelDriver(Driver):
         ids = self.index.tolist()
         # (whatever came late after the last read is stale: dropped, not this read's answer)
         got = self._sync_read(self.cfg.hardware_error_address, 1)
+        silent: dict[int, str] = {}  # the servos with status_misses reads in a row without a reading
+        back = []  # servos reported silent that answer again
         for i in ids:
             err, data = got.get(i, (0, b""))
             if i not in got or err & 0x7F or not data:
                 # silent, or a reply that is no reading (an error in its status packet, a CRC
-                # error of a noisy bus among them: one reconnected the whole chain at once): a
-                # miss, and status_misses of them in a row a fault
+                # error of a noisy bus among them: one reconnected the whole chain at once): a miss
                 self._misses[i] += 1
                 if self._misses[i] < self.cfg.status_misses:
                     continue
                 if i in got:
-                    raise DeviceIOError(f"Dynamixel id {i}: status {dynamixel.describe_status_error(err) or 'without data'}"
-                                        f" on reading address {self.cfg.hardware_error_address}, {self._misses[i]} "
-                                        "reads in a row (a series without the register there: hardware_error_address)")
-                raise DeviceIOError(f"Dynamixel id {i}: no status reply to {self._misses[i]} reads in a row "
-                                    "(id, baud rate, wiring or power; a servo whose Status Return Level is 0 "
-                                    "answers no read: status_period_s = 0 stops these reads)")
+                    silent[i] = (f"Dynamixel id {i}: status {dynamixel.describe_status_error(err) or 'without data'} "
+                                 f"on reading address {self.cfg.hardware_error_address}, {self._misses[i]} reads in a "
+                                 "row (a series without the register there: hardware_error_address)")
+                else:
+                    silent[i] = (f"Dynamixel id {i}: no status reply to {self._misses[i]} reads in a row (id, baud "
+                                 "rate, wiring or power; a servo whose Status Return Level is 0 answers no read: "
+                                 "status_period_s = 0 stops these reads)")
+                continue
+            if ("silent", i) in self.device_faults:
+                back.append(i)
             self._misses[i] = 0
             hw = data[0]
             if hw or err & dynamixel.ALERT:
                 self._hardware_error(i, hw)
             elif i in self._hw_faults:
                 self._hardware_error_gone(i)
+        self._silent_servos(silent, back)
+
+    def _silent_servos(self, silent: dict[int, str], back: list[int]) -> None:
+        """Servos without a reading for ``status_misses`` reads in a row: each one reported (in
+        :attr:`device_faults`, warned once) while the others go on (one silent servo reconnected
+        the whole chain, for as long as it was silent, re-enabling and ramping the others each
+        time); all of them is a device fault (the adapter, the baud rate, the bus's power: the
+        sink reconnects). One that answers again (its power back: its torque off, its Profile
+        Velocity unlimited) is a device fault too: the reconnect enables the chain again, from
+        where each servo is."""
+        if len(silent) == len(self.index):
+            i, why = next(iter(silent.items()))
+            raise DeviceIOError(f"no servo answered {self._misses[i]} status reads in a row ({why})")
+        for i, why in silent.items():
+            if ("silent", i) not in self.device_faults:
+                self.device_faults[("silent", i)] = why
+                self.device_fault_reports += 1
+                log.warning("output %s: %s; the other servos go on", self.cfg.sink_name, why)
+        for i in back:
+            self.device_faults.pop(("silent", i), None)
+        if back:
+            raise DeviceIOError(f"Dynamixel id {back[0]} answers again after its silence: the chain is enabled "
+                                "again (a servo whose power came back has its torque off)")
 
 
     def _hardware_error(self, i: int, hw: int) -> None:
