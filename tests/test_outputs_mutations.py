@@ -322,6 +322,26 @@ def test_a_status_packet_error_on_the_health_read_is_a_fault(err, name, monkeypa
 
 
 @pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pseudo-terminal")
+def test_a_servo_power_cycled_after_a_hardware_error_waits_for_the_estop_clear(monkeypatch):
+    """Servo 2 overheats, then a person switches it off (silent for 3 reads) and on again: it
+    answers with no hardware error and its torque off. A servo silent for a while is enabled
+    again by a reconnect when it answers (its power came back), but one that was in hardware
+    error is not: its recovery waits for an e-stop clear whichever way it was rebooted."""
+    plan = {0: (0x80, 4), 1: None, 2: None, 3: None}
+    bus = ScriptedServoBus([1, 2, 3], lambda k, i: plan.get(k, (0, 0)) if i == 2 else (0, 0))
+    d = dxl_driver(bus, monkeypatch, status_misses=3)
+    try:
+        for k in range(5):
+            d.poll_status(0.5 * k)  # (no reconnect at the fifth: it answers again)
+        assert list(d.device_faults) == [2]
+        assert d.device_faults[2].startswith("Dynamixel id 2: no hardware error now (rebooted)")
+        assert "mocapd estop --clear" in d.device_faults[2]
+    finally:
+        d.close()
+        bus.close()
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "openpty"), reason="needs a pseudo-terminal")
 def test_the_alert_bit_alone_reports_the_servo_and_faults_nothing(monkeypatch):
     """The status packet's alert bit (Error bit 7) says the servo's Hardware Error Status is
     set, whatever the byte read (a series whose register is elsewhere): servo 2 is reported,

@@ -1032,7 +1032,8 @@ class DynamixelDriver(Driver):
 
     def poll_status(self, now):
         """Every ``status_period_s``: Sync Read of Hardware Error Status. A servo silent for
-        ``status_misses`` reads in a row is a device fault. A servo reporting a hardware error
+        ``status_misses`` reads in a row is reported, every servo silent a device fault
+        (:meth:`_silent_servos`). A servo reporting a hardware error
         (its register non-zero, or the alert bit of its status) has switched its own torque off:
         it is reported (:meth:`_hardware_error`) and the others go on being driven on the same
         connection (a fault reconnected the whole chain, again and again until the servo was
@@ -1066,7 +1067,11 @@ class DynamixelDriver(Driver):
                                  "status_period_s = 0 stops these reads)")
                 continue
             if ("silent", i) in self.device_faults:
-                back.append(i)
+                # (one in hardware error before is not enabled by a reconnect: an e-stop clear does)
+                if i in self._hw_faults:
+                    self.device_faults.pop(("silent", i))
+                else:
+                    back.append(i)
             self._misses[i] = 0
             hw = data[0]
             if hw or err & dynamixel.ALERT:
@@ -1082,7 +1087,8 @@ class DynamixelDriver(Driver):
         time); all of them is a device fault (the adapter, the baud rate, the bus's power: the
         sink reconnects). One that answers again (its power back: its torque off, its Profile
         Velocity unlimited) is a device fault too: the reconnect enables the chain again, from
-        where each servo is."""
+        where each servo is; unless it was in hardware error before (:meth:`_hardware_error`:
+        an e-stop clear enables it, however it was rebooted)."""
         if len(silent) == len(self.index):
             i, why = next(iter(silent.items()))
             raise DeviceIOError(f"no servo answered {self._misses[i]} status reads in a row ({why})")
@@ -1096,7 +1102,6 @@ class DynamixelDriver(Driver):
         if back:
             raise DeviceIOError(f"Dynamixel id {back[0]} answers again after its silence: the chain is enabled "
                                 "again (a servo whose power came back has its torque off)")
-
 
     def _hardware_error(self, i: int, hw: int) -> None:
         """Servo ``i`` reports hardware error bits ``hw`` (0: only the alert bit): in
