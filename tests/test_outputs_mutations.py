@@ -289,6 +289,11 @@ def test_a_servo_that_answers_between_silences_is_not_counted_silent_in_a_row(mo
         assert d.device_faults[("silent", 3)].startswith("Dynamixel id 3: no status reply to 3 reads in a row")
         with pytest.raises(DeviceIOError, match="id 1 answers again"):
             d.poll_status(3.0)
+        d.close()  # (the sink's reconnect: an enable switches every servo on, servo 3 too)
+        d.open()
+        d.enable()
+        assert d.device_faults == {}  # servo 3 answering now is no reason to enable the chain again
+        d.poll_status(3.5)
     finally:
         d.close()
         bus.close()

@@ -943,6 +943,10 @@ class DynamixelDriver(Driver):
         self.link.write(dynamixel.sync_torque(self.index.tolist(), True, self.cfg.torque_address))
         # a servo in hardware error refuses it; one rebooted since takes it: the next health read says
         self._recheck = set(self._hw_faults)
+        # a silent one got it too: its answer after this is no reason to enable the chain again
+        # (still silent, it is reported again after status_misses reads)
+        for key in [k for k in self.device_faults if isinstance(k, tuple) and k[0] == "silent"]:
+            del self.device_faults[key]
 
     def safe_off(self):
         """Sync Write Torque Enable = 0, after the queued packets are discarded. The discard may
