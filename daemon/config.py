@@ -384,7 +384,8 @@ class OutputConfig(Section):
         description="cubemars: firmware ranges p_max rad, v_max rad/s, t_max N m, kp_max, kd_max (AK70-10)")
     reply_timeout_s: float = Field(
         1.0, ge=0, le=10, description="cubemars: a motor in motor mode that answers none of its commands for this "
-        "long is a device fault (reported, reconnected: motor mode entered again); 0 = don't check")
+        "long is reported (the others go on); every motor silent, or one answering again, is a device fault "
+        "(reported, reconnected: motor mode entered again); 0 = don't check")
     heartbeat_timeout_s: float = Field(
         1.0, ge=0, le=10, description="odrive: a node silent this long, reporting an axis error, or out of closed "
         "loop this long after enable is a device fault (reported, reconnected); 0 = don't read heartbeats")

@@ -71,12 +71,23 @@ class FakeAk(_FakeNodes):
         self.pos = dict.fromkeys(ids, 0.0)
         self.motor_mode = dict.fromkeys(ids, False)
         self.handled = 0
+        self.unpowered: set[int] = set()  # motors that take and answer nothing
+        self.commands = dict.fromkeys(ids, 0)  # position commands taken in motor mode
         self.start()
+
+    def power(self, i, on):
+        """Motor ``i`` loses its power (silent) or gets it back (in rest mode, as after power-up)."""
+        with self.lock:
+            if on:
+                self.unpowered.discard(i)
+                self.motor_mode[i] = False
+            else:
+                self.unpowered.add(i)
 
     def run(self):
         while not self._halt.is_set():
             m = self.bus.recv(0.005)
-            if m is None or m.arbitration_id not in self.pos or m.is_error_frame:
+            if m is None or m.arbitration_id not in self.pos or m.is_error_frame or m.arbitration_id in self.unpowered:
                 continue
             i, d = m.arbitration_id, bytes(m.data)
             with self.lock:
@@ -88,6 +99,7 @@ class FakeAk(_FakeNodes):
                     self.pos[i] = 0.0
                 elif self.motor_mode[i]:
                     self.pos[i] = cubemars.unpack_command(d)[0]
+                    self.commands[i] += 1
                 reply = cubemars.pack_reply(i, self.pos[i], 0.0, 0.0)
                 self.handled += 1
             self.bus.send(can.Message(arbitration_id=0, data=reply, is_extended_id=False))
@@ -454,6 +466,83 @@ def test_a_cubemars_motor_that_stops_answering_is_a_fault_and_motor_mode_is_ente
     finally:
         s.driver.close()
         ak.bus.shutdown()
+
+
+def test_one_silent_cubemars_motor_is_reported_and_the_others_go_on(request, caplog):
+    """One motor of two loses its power: the sink reconnected every ~0.6 s for as long as it was
+    silent, entering motor mode again and ramping the other each time. Now it is the sink's
+    device_fault (warned once) and the other goes on, on the same connection; when it answers
+    again (in rest mode, limp: it ignores commands) the sink reconnects once, which enters motor
+    mode from where each motor is."""
+    chan = f"cm1-{request.node.name}"
+    ak = FakeAk(chan, [1, 2])
+    s = sink_on("cubemars", chan, reply_timeout_s=0.5)
+    try:
+        t = 0.0
+
+        def run(n):
+            nonlocal t
+            for _ in range(n):
+                s.submit(BENT)
+                s._tick(t)
+                wait_for(lambda: ak.bus.queue.empty(), 1.0)  # (the sink's clock is simulated)
+                time.sleep(0.0002)
+                t += 0.01
+
+        run(50)
+        assert s.stats()["errors"] == 0 and all(ak.motor_mode.values())
+        ak.power(2, False)
+        with caplog.at_level(logging.WARNING):
+            run(100)
+        st = s.stats()
+        assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, s.last_error
+        assert st["device_fault"].startswith("CubeMars motor 2: no reply to its commands"), st["device_fault"]
+        assert len([r for r in caplog.records if "CubeMars motor 2" in r.getMessage()]) == 1
+        taken = ak.commands[1]
+        run(30)
+        assert ak.commands[1] >= taken + 25  # the other motor goes on being driven
+        ak.power(2, True)
+        run(60)
+        st = s.stats()
+        assert st["reconnects"] == 1 and "CubeMars motor 2 answers again" in s.last_error, s.last_error
+        assert st["device_fault"] == "" and all(ak.motor_mode.values())
+    finally:
+        s.driver.close()
+        ak.close()
+
+
+def test_a_cubemars_motor_off_at_the_start_is_reported_and_entered_once_it_answers(request):
+    """A motor without power at the connection answers no enter motor mode: reported, the other
+    goes on; powered, it answers the commands in rest mode (ignoring them): one reconnect
+    enters motor mode."""
+    chan = f"cm0-{request.node.name}"
+    ak = FakeAk(chan, [1, 2])
+    ak.power(2, False)
+    s = sink_on("cubemars", chan, reply_timeout_s=0.5)
+    try:
+        t = 0.0
+
+        def run(n):
+            nonlocal t
+            for _ in range(n):
+                s.submit(BENT)
+                s._tick(t)
+                wait_for(lambda: ak.bus.queue.empty(), 1.0)
+                time.sleep(0.0002)
+                t += 0.01
+
+        run(100)
+        st = s.stats()
+        assert st["connected"] and st["reconnects"] == 0, s.last_error
+        assert st["device_fault"].startswith("CubeMars motor 2: no reply to enter motor mode"), st["device_fault"]
+        assert ak.motor_mode == {1: True, 2: False} and ak.commands[1] > 50
+        ak.power(2, True)
+        run(60)
+        assert s.stats()["reconnects"] == 1 and ak.motor_mode == {1: True, 2: True}, s.last_error
+        assert s.stats()["device_fault"] == ""
+    finally:
+        s.driver.close()
+        ak.close()
 
 
 def test_an_error_class_is_logged_once_not_at_every_reconnect(request, caplog):

@@ -1376,29 +1376,53 @@ class CubemarsDriver(_CanDriver):
         return max(self.timeout, 0.0)
 
     def poll_status(self, now):
-        """The replies since the last tick (read and dropped, so none go stale); in motor mode a
+        """The replies since the last tick (read and dropped, so none go stale). In motor mode a
         motor none came from for ``reply_timeout_s``, or that did not answer enter motor mode
-        (:meth:`read_positions`) that long ago, is a DeviceIOError."""
+        (:meth:`read_positions`) that long ago, is silent: reported (:attr:`device_faults`,
+        warned once) while the others go on (one silent motor reconnected the whole bus every
+        ~0.6 s, entering motor mode again and ramping the others each time); every motor
+        silent is a DeviceIOError. A silent one that answers now (back from a power loss: in
+        rest mode, limp, ignoring commands), or one that answers commands but not the enter, is
+        a DeviceIOError too: the reconnect enters motor mode from where each motor is."""
         frames = self.link.receive(None)
         if self.timeout <= 0 or not self._enabled:
             return
         if self._since is None:
             self._since = now
-        # a motor that did not answer enter motor mode did not get it (off, or booting): it ignores
-        # the commands, and answers them once it is up in rest mode, so its silence ends
-        late = sorted(set(self.ids) - self._answered) if self._answered is not None else []
-        if late and now - self._since > self.timeout:
-            raise DeviceIOError(f"CubeMars motor {late[0]}: no reply to enter motor mode (power, motor id, CAN "
-                                "bitrate): it ignores commands until it gets one")
         for m in frames:
             r = None if m.is_extended_id or m.is_remote_frame else cubemars.unpack_reply(bytes(m.data), self.ranges)
             if r is not None and r[0] in self.ids:
                 self._seen[r[0]] = now
+        # a motor that did not answer enter motor mode did not get it (off, or booting): it ignores
+        # the commands, and answers them once it is up in rest mode, so its silence ends
+        late = set(self.ids) - self._answered if self._answered is not None else set()
+        silent: dict[int, str] = {}
+        back = []
         for i in self.ids:
             last = max(self._seen.get(i, self._since), self._since)
-            if now - last > self.timeout:
-                raise DeviceIOError(f"CubeMars motor {i}: no reply to its commands for {now - last:.2f} s (power, "
-                                    "motor id, CAN bitrate; reply_timeout_s = 0 stops checking)")
+            if i in late and now - self._since > self.timeout:
+                if self._seen.get(i, -math.inf) >= self._since:  # up now, in rest mode: it needs the enter
+                    back.append(i)
+                else:
+                    silent[i] = (f"CubeMars motor {i}: no reply to enter motor mode (power, motor id, CAN bitrate): "
+                                 "it ignores commands until it gets one")
+            elif now - last > self.timeout:
+                silent[i] = (f"CubeMars motor {i}: no reply to its commands for {now - last:.2f} s (power, motor "
+                             "id, CAN bitrate; reply_timeout_s = 0 stops checking)")
+            elif ("silent", i) in self.device_faults:
+                back.append(i)
+        if len(silent) == len(self.ids):
+            raise DeviceIOError(next(iter(silent.values())))
+        for i, why in silent.items():
+            if ("silent", i) not in self.device_faults:
+                self.device_faults[("silent", i)] = why
+                self.device_fault_reports += 1
+                log.warning("output %s: %s; the other motors go on", self.cfg.sink_name, why)
+        for i in back:
+            self.device_faults.pop(("silent", i), None)
+        if back:
+            raise DeviceIOError(f"CubeMars motor {back[0]} answers again (back from a power loss it is in rest "
+                                "mode, limp): motor mode is entered again")
 
     def frames(self, commands):
         return [(int(i), cubemars.pack_command(float(v), 0.0, self.cfg.mit_kp, self.cfg.mit_kd, 0.0, self.ranges),
@@ -1430,6 +1454,7 @@ class CubemarsDriver(_CanDriver):
         for i in self.index:
             self.link.write(int(i), cubemars.ENTER_MOTOR_MODE)
         self._enabled, self._since, self._answered = True, None, None
+        self.device_faults.clear()  # (the silent ones got the enter too: poll_status says again)
 
     def read_positions(self):
         """The motors answer the enter-motor-mode command (sent by :meth:`enable`) with their
