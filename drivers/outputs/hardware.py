@@ -1353,7 +1353,8 @@ class OdriveDriver(_CanDriver):
 class CubemarsDriver(_CanDriver):
     """MIT commands per motor. A motor answers every frame it gets with its state; with
     ``reply_timeout_s`` > 0 one in motor mode that answers none for that long (no power, a
-    wrong id or bitrate) is a fault: the sink reports it and reconnects, which enters motor
+    wrong id or bitrate) is reported while the others go on, and when it answers again (or
+    when all are silent) it is a fault: the sink reports it and reconnects, which enters motor
     mode again (a motor back from a power loss is in rest mode, limp, and ignores commands)."""
 
     kind = "cubemars"
