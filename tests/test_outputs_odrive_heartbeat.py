@@ -1,5 +1,5 @@
-"""ODrive heartbeats: axis errors, silent nodes and a node falling out of closed loop are device
-faults that the sink reports and retries; a fake ODrive on python-can's virtual bus answers
+"""ODrive heartbeats: silent nodes and a node falling out of closed loop are device faults that
+the sink reports and retries, a node's axis error is reported while the others go on; a fake ODrive on python-can's virtual bus answers
 Set_Axis_State and sends heartbeats the way the firmware does (CAN Simple, heartbeat cmd 0x001)."""
 
 import struct
@@ -104,27 +104,47 @@ def test_healthy_nodes_run_without_faults(rig):
     assert set(sink.driver.heartbeats) == set(fake.state)
 
 
-def test_axis_error_is_reported_retried_and_recovers_once_cleared(rig):
+def test_axis_error_of_one_node_is_reported_the_others_go_on_and_it_recovers_once_cleared(rig, caplog):
+    """A node's axis error (the ODrive has idled that axis) reconnected the whole bus, again and
+    again while the error was latched: the other nodes got almost no command for as long (and
+    closed loop asked of them at each reconnect). Now the node is named with its error (the
+    sink's device_fault, warned once), the others go on being driven on the same connection,
+    and mocapd still never clears an ODrive error: once a person has, the sink reconnects once,
+    which asks the node for closed loop again and ramps from where each axis is."""
     sink, fake = rig()
     t = run(sink, fake, 0.0, 0.5)
-    node = sorted(fake.state)[1]
+    node, other = sorted(fake.state)[1], sorted(fake.state)[0]
     fake.fault(node, 0x40)  # motor failed
-    t = run(sink, fake, t, 0.3)
+    with caplog.at_level("WARNING"):
+        t = run(sink, fake, t, 0.3)
     st = sink.stats()
-    assert not st["connected"] and st["errors"] >= 1
-    assert f"node {node} reports axis error 0x00000040" in sink.last_error
-    # the error stays latched: the sink keeps retrying (backoff) and keeps reporting
-    sent = sink.sent
+    assert st["connected"] and st["errors"] == 0, sink.last_error
+    assert st["device_fault"].startswith(f"ODrive node {node} reports axis error 0x00000040"), st["device_fault"]
+    assert len([r for r in caplog.records if f"node {node} reports axis error" in r.getMessage()]) == 1
+    # the error stays latched: the other node goes on, the errored one is not asked again
+    sent, taken, to_it = sink.sent, fake.positions[other], fake.positions[node]
     t = run(sink, fake, t, 3.0)
-    assert sink.stats()["errors"] >= 2 and sink.sent - sent < 100
+    assert sink.sent - sent == 300 and fake.positions[other] - taken == 300
+    assert fake.positions[node] == to_it  # no targets to a node in error (a person may be at it)
+    assert sink.stats()["reconnects"] == 0 and fake.state[node] == odrive.AXIS_STATE_IDLE
     fake.error[node] = 0  # a person cleared it
-    t = run(sink, fake, t, 4.0)
+    t = run(sink, fake, t, 1.0)
     st = sink.stats()
-    assert st["connected"] and st["reconnects"] >= 1
+    assert st["connected"] and st["reconnects"] == 1 and st["device_fault"] == "", sink.last_error
+    assert f"ODrive node {node}: axis error cleared" in sink.last_error
     assert fake.state[node] == odrive.AXIS_STATE_CLOSED_LOOP  # the reconnect asked for closed loop again
     sent = sink.sent
     run(sink, fake, t, 0.5)
     assert sink.sent - sent == 50
+
+
+def test_every_node_in_axis_error_is_a_fault(rig):
+    sink, fake = rig()
+    t = run(sink, fake, 0.0, 0.5)
+    for n in fake.state:
+        fake.fault(n, 0x40)
+    run(sink, fake, t, 0.3)
+    assert not sink.stats()["connected"] and "reports axis error 0x00000040" in sink.last_error
 
 
 def test_a_silent_node_is_a_fault_unless_heartbeats_are_off(rig):

@@ -1185,9 +1185,10 @@ class OdriveDriver(_CanDriver):
     """Set_Input_Pos per node, and the nodes' heartbeats read every tick.
 
     With ``heartbeat_timeout_s`` > 0 a fault is raised (the sink reports it and reconnects, which
-    asks for closed loop again) when a node reports an axis error, when it is not in closed loop
-    ``heartbeat_timeout_s`` after it was asked to be, or when no heartbeat came from it for that
-    long. Errors are never cleared by mocapd: a latched ODrive error needs a person."""
+    asks for closed loop again) when a node is not in closed loop ``heartbeat_timeout_s`` after
+    it was asked to be, or when no heartbeat came from it for that long. A node reporting an
+    axis error is reported and sent nothing while the others go on (:meth:`_axis_errors`).
+    Errors are never cleared by mocapd: a latched ODrive error needs a person."""
 
     kind = "odrive"
 
@@ -1207,6 +1208,14 @@ class OdriveDriver(_CanDriver):
     def frames(self, commands):
         return [(odrive.arbitration_id(int(i), odrive.SET_INPUT_POS), odrive.set_input_pos(float(v)), False)
                 for i, v in zip(self.index, commands, strict=True)]
+
+    def send(self, commands, now):
+        """Set_Input_Pos to every node but those reported in axis error (:meth:`_axis_errors`)."""
+        skip = {k[1] for k in self.device_faults if k[0] == "axis error"}
+        for fid, data, ext in self.frames(commands):
+            if odrive.split_id(fid)[0] not in skip:
+                self.link.write(fid, data, ext)
+        return True
 
     def _state(self, state):
         for i in self.index:
@@ -1333,21 +1342,49 @@ class OdriveDriver(_CanDriver):
                 self.heartbeats[hb.node_id] = hb
                 self._seen[hb.node_id] = now
         where = "ODrive node"
+        errored: dict[int, str] = {}
+        cleared = []  # nodes reported in axis error whose heartbeat says none now, idle
         for n in self.nodes:
             hb = self.heartbeats.get(n)
             if not self._enabled and hb is not None and hb.axis_state == odrive.AXIS_STATE_CLOSED_LOOP:
                 self._idle_again(n, now)
-            if hb is not None and hb.axis_error:
-                raise DeviceIOError(f"{where} {n} reports axis error 0x{hb.axis_error:08x} ({hb.state_name}); "
-                                    "clear it on the ODrive (odrivetool or Clear_Errors)")
             last = self._seen.get(n, self._since)
             if now - last > self.timeout:
                 raise DeviceIOError(f"{where} {n}: no heartbeat for {now - last:.2f} s (wiring, node id, bitrate "
                                     "or can.heartbeat_rate_ms; heartbeat_timeout_s = 0 stops reading them)")
+            if hb is not None and hb.axis_error:
+                errored[n] = (f"{where} {n} reports axis error 0x{hb.axis_error:08x} ({hb.state_name}); clear it on "
+                              "the ODrive (odrivetool or Clear_Errors)")
+                continue  # (idle by its own doing: no closed loop to expect of it)
+            if ("axis error", n) in self.device_faults:
+                self.device_faults.pop(("axis error", n))
+                cleared.append(n)
+                continue
             if (self._enabled and hb is not None and hb.axis_state != odrive.AXIS_STATE_CLOSED_LOOP
                     and now - self._since > self.timeout):
                 raise DeviceIOError(f"{where} {n} is in {hb.state_name}, not closed loop, "
                                     f"{now - self._since:.2f} s after it was asked")
+        self._axis_errors(errored, cleared)
+
+    def _axis_errors(self, errored: dict[int, str], cleared: list[int]) -> None:
+        """Nodes reporting an axis error (the ODrive has idled the axis itself): each reported in
+        :attr:`device_faults` (warned once per error) while the others go on being driven (one
+        node's error reconnected the whole bus, again and again while it was latched, the other
+        nodes almost uncommanded meanwhile); every node in error is a device fault. A node in
+        error is sent no Set_Input_Pos (:meth:`send`): a person at it (odrivetool over USB)
+        who clears the error and asks for closed loop gets no stream of targets from elsewhere.
+        mocapd never clears an ODrive error: one a person has cleared is a device fault, so the
+        reconnect asks it for closed loop again, ramped from where each axis is (under an
+        e-stop the clear's enable does that)."""
+        if errored and len(errored) == len(self.nodes):
+            raise DeviceIOError(next(iter(errored.values())))
+        for n, why in errored.items():
+            if self.device_faults.get(("axis error", n)) != why:
+                self.device_faults[("axis error", n)] = why
+                self.device_fault_reports += 1
+                log.warning("output %s: %s; the other nodes go on", self.cfg.sink_name, why)
+        if cleared and self._enabled:
+            raise DeviceIOError(f"ODrive node {cleared[0]}: axis error cleared: closed loop is asked for again")
 
 
 class CubemarsDriver(_CanDriver):
