@@ -2386,8 +2386,8 @@ class Pipeline:
         return self.metrics.rates[stage].rate()
 
     def status_line(self) -> str:
-        """Short STATUS= text: fps and tracking state, the outputs not connected and a recording
-        whose writes fail."""
+        """Short STATUS= text: fps and tracking state, the outputs not connected or with a device
+        fault, and a recording whose writes fail."""
         st = self.tracking.state or "no person"
         cams = sum(1 for w in self.workers.values() if w.up)
         line = (f"{self.fps('publish'):.1f} poses/s, {st}, {self.tracking.ratio * 100:.0f}% tracked, "
@@ -2398,6 +2398,10 @@ class Pipeline:
         down = [s.name for s in getattr(self._fanout, "sinks", ()) if getattr(s, "connected", True) is False]
         if down:  # (a servo controller unplugged, a port taken: reported and retried)
             line += f", outputs not connected: {', '.join(down)}"
+        faulted = [s.name for s in getattr(self._fanout, "sinks", ())
+                   if getattr(getattr(s, "driver", None), "device_faults", None)]
+        if faulted:  # (a servo in hardware error, a Maestro's error bits: the others go on)
+            line += f", device faults on outputs: {', '.join(faulted)} (mocapd status says which)"
         rec = self._recorder
         failing = rec.failing if rec is not None else getattr(self, "recording_failed", None)
         if failing:  # (a full disk: the log says more)

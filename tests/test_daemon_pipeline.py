@@ -825,6 +825,12 @@ def test_status_names_outputs_not_connected_and_a_failing_recording():
     assert pipe.status_line().endswith(", outputs not connected: arm, head")
     pipe._fanout.sinks[0].connected = pipe._fanout.sinks[3].connected = True
     assert "not connected" not in pipe.status_line()
+    # a device fault the link goes on without (a servo in hardware error: it was a reconnect, so
+    # "not connected"): named too, while it lasts
+    pipe._fanout.sinks[0].driver = ns(device_faults={2: "Dynamixel id 2: hardware error (overheating)"})
+    assert pipe.status_line().endswith(", device faults on outputs: arm (mocapd status says which)")
+    pipe._fanout.sinks[0].driver.device_faults = {}
+    assert "device faults" not in pipe.status_line()
 
     class Rec:
         full = True
