@@ -711,6 +711,9 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         row = ", ".join(f"{k} {st[k]}" for k in keys) or "-"
         if st.get("errors") and st.get("last_error"):  # (why: a port held by a running daemon, ...)
             row += f"; last error: {st['last_error']}"
+        if st.get("device_faults"):  # (a servo in hardware error, a Maestro's error bits: the link went on)
+            row += f"; device faults {st['device_faults']}, " + (f"at the end: {st['device_fault']}"
+                                                               if st.get("device_fault") else "none at the end")
         rows.append((f"sink {name}", row))
     for name, why in run.extra.get("output_losses", {}).items():
         rows.append((f"output {name} lost data", why))

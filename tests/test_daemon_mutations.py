@@ -819,6 +819,15 @@ def test_the_replay_summary_names_a_sinks_last_error():
     got = dict(summary_rows(ReplayRun([_row(i + 1, 0) for i in range(3)], ["cam0"], 3.0, {"sinks": sinks}, {})))
     assert got["sink websocket"] == f"submitted 10, drops 6, errors 5, clients 0; last error: {err}"
     assert got["sink vmc"] == "submitted 10, drops 0, errors 0"
+    # what a device reported of a part of the rig the link went on without (no error of the sink's)
+    hw = "Dynamixel id 2: hardware error (overheating)"
+    sinks = {"arm": {"submitted": 10, "errors": 0, "device_faults": 2, "device_fault": hw},
+             "head": {"submitted": 10, "errors": 0, "device_faults": 1, "device_fault": ""},
+             "legs": {"submitted": 10, "errors": 0, "device_faults": 0, "device_fault": ""}}
+    got = dict(summary_rows(ReplayRun([_row(i + 1, 0) for i in range(3)], ["cam0"], 3.0, {"sinks": sinks}, {})))
+    assert got["sink arm"] == f"submitted 10, errors 0; device faults 2, at the end: {hw}"
+    assert got["sink head"] == "submitted 10, errors 0; device faults 1, none at the end"
+    assert got["sink legs"] == "submitted 10, errors 0"
 
 
 def test_a_realtime_replay_below_0_9_of_the_recorded_speed_says_it_fell_behind():
