@@ -147,10 +147,29 @@ def test_every_node_in_axis_error_is_a_fault(rig):
     assert not sink.stats()["connected"] and "reports axis error 0x00000040" in sink.last_error
 
 
-def test_a_silent_node_is_a_fault_unless_heartbeats_are_off(rig):
+def test_a_silent_node_is_reported_the_others_go_on_and_all_silent_is_a_fault(rig, caplog):
+    """One node of two without heartbeats (its power, its CAN wire) reconnected the whole bus
+    every ~1 s for as long as it was silent, closed loop asked of the other and its ramp
+    restarted each time: now it is the sink's device_fault (warned once) and the other goes
+    on; when its heartbeats come back (powered again: idle) the sink reconnects once, which
+    asks for closed loop. Every node silent is a fault; heartbeat_timeout_s = 0 reads none."""
     sink, fake = rig(answer=[1])
-    run(sink, fake, 0.0, 1.5)
-    assert sink.stats()["errors"] >= 1 and "node 2: no heartbeat" in sink.last_error
+    with caplog.at_level("WARNING"):
+        t = run(sink, fake, 0.0, 2.5)
+    st = sink.stats()
+    assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, sink.last_error
+    assert st["device_fault"].startswith("ODrive node 2: no heartbeat for"), st["device_fault"]
+    assert len([r for r in caplog.records if "node 2: no heartbeat" in r.getMessage()]) == 1
+    assert fake.state[1] == odrive.AXIS_STATE_CLOSED_LOOP and fake.positions[1] >= 240
+    fake.state[2] = odrive.AXIS_STATE_IDLE  # powered again
+    fake.answer.add(2)
+    run(sink, fake, t, 1.0)
+    st = sink.stats()
+    assert st["reconnects"] == 1 and "ODrive node 2: heartbeats again" in sink.last_error, sink.last_error
+    assert st["device_fault"] == "" and fake.state[2] == odrive.AXIS_STATE_CLOSED_LOOP
+    sink1, fake1 = rig(answer=[])
+    run(sink1, fake1, 0.0, 1.5)
+    assert sink1.stats()["errors"] >= 1 and "no heartbeat" in sink1.last_error
     sink2, fake2 = rig(answer=[], heartbeat_timeout_s=0)
     run(sink2, fake2, 0.0, 1.5)
     st = sink2.stats()

@@ -1186,8 +1186,8 @@ class OdriveDriver(_CanDriver):
 
     With ``heartbeat_timeout_s`` > 0 a fault is raised (the sink reports it and reconnects, which
     asks for closed loop again) when a node is not in closed loop ``heartbeat_timeout_s`` after
-    it was asked to be, or when no heartbeat came from it for that long. A node reporting an
-    axis error is reported and sent nothing while the others go on (:meth:`_axis_errors`).
+    it was asked to be. A node reporting an axis error (then sent nothing), or with no
+    heartbeat for that long, is reported while the others go on (:meth:`_axis_errors`).
     Errors are never cleared by mocapd: a latched ODrive error needs a person."""
 
     kind = "odrive"
@@ -1343,30 +1343,37 @@ class OdriveDriver(_CanDriver):
                 self._seen[hb.node_id] = now
         where = "ODrive node"
         errored: dict[int, str] = {}
-        cleared = []  # nodes reported in axis error whose heartbeat says none now, idle
+        silent: dict[int, str] = {}
+        cleared = []  # (node, what) reported in axis error or silent that are not any more
         for n in self.nodes:
             hb = self.heartbeats.get(n)
             if not self._enabled and hb is not None and hb.axis_state == odrive.AXIS_STATE_CLOSED_LOOP:
                 self._idle_again(n, now)
             last = self._seen.get(n, self._since)
             if now - last > self.timeout:
-                raise DeviceIOError(f"{where} {n}: no heartbeat for {now - last:.2f} s (wiring, node id, bitrate "
-                                    "or can.heartbeat_rate_ms; heartbeat_timeout_s = 0 stops reading them)")
+                silent[n] = (f"{where} {n}: no heartbeat for {now - last:.2f} s (wiring, node id, bitrate or "
+                             "can.heartbeat_rate_ms; heartbeat_timeout_s = 0 stops reading them)")
+                continue
+            if ("silent", n) in self.device_faults:
+                self.device_faults.pop(("silent", n))
+                cleared.append((n, "heartbeats again"))
+                continue
             if hb is not None and hb.axis_error:
                 errored[n] = (f"{where} {n} reports axis error 0x{hb.axis_error:08x} ({hb.state_name}); clear it on "
                               "the ODrive (odrivetool or Clear_Errors)")
                 continue  # (idle by its own doing: no closed loop to expect of it)
             if ("axis error", n) in self.device_faults:
                 self.device_faults.pop(("axis error", n))
-                cleared.append(n)
+                cleared.append((n, "axis error cleared"))
                 continue
             if (self._enabled and hb is not None and hb.axis_state != odrive.AXIS_STATE_CLOSED_LOOP
                     and now - self._since > self.timeout):
                 raise DeviceIOError(f"{where} {n} is in {hb.state_name}, not closed loop, "
                                     f"{now - self._since:.2f} s after it was asked")
-        self._axis_errors(errored, cleared)
+        self._axis_errors(errored, silent, cleared)
 
-    def _axis_errors(self, errored: dict[int, str], cleared: list[int]) -> None:
+    def _axis_errors(self, errored: dict[int, str], silent: dict[int, str],
+                     cleared: list[tuple[int, str]]) -> None:
         """Nodes reporting an axis error (the ODrive has idled the axis itself): each reported in
         :attr:`device_faults` (warned once per error) while the others go on being driven (one
         node's error reconnected the whole bus, again and again while it was latched, the other
@@ -1375,16 +1382,24 @@ class OdriveDriver(_CanDriver):
         who clears the error and asks for closed loop gets no stream of targets from elsewhere.
         mocapd never clears an ODrive error: one a person has cleared is a device fault, so the
         reconnect asks it for closed loop again, ramped from where each axis is (under an
-        e-stop the clear's enable does that)."""
-        if errored and len(errored) == len(self.nodes):
-            raise DeviceIOError(next(iter(errored.values())))
-        for n, why in errored.items():
-            if self.device_faults.get(("axis error", n)) != why:
-                self.device_faults[("axis error", n)] = why
-                self.device_fault_reports += 1
-                log.warning("output %s: %s; the other nodes go on", self.cfg.sink_name, why)
+        e-stop the clear's enable does that). A node silent for ``heartbeat_timeout_s`` is
+        reported the same way (still sent its targets), and when its heartbeats come back (its
+        power back: idle) the sink reconnects the same way. Every node silent or in error is a
+        device fault."""
+        if errored or silent:
+            if len(set(errored) | set(silent)) == len(self.nodes):
+                raise DeviceIOError(next(iter({**silent, **errored}.values())))
+        for key, found in (("axis error", errored), ("silent", silent)):
+            for n, why in found.items():
+                if key == "silent" and ("silent", n) in self.device_faults:
+                    continue  # (its message counts the seconds: warned once)
+                if self.device_faults.get((key, n)) != why:
+                    self.device_faults[(key, n)] = why
+                    self.device_fault_reports += 1
+                    log.warning("output %s: %s; the other nodes go on", self.cfg.sink_name, why)
         if cleared and self._enabled:
-            raise DeviceIOError(f"ODrive node {cleared[0]}: axis error cleared: closed loop is asked for again")
+            n, what = cleared[0]
+            raise DeviceIOError(f"ODrive node {n}: {what}: closed loop is asked for again")
 
 
 class CubemarsDriver(_CanDriver):
