@@ -236,8 +236,10 @@ CHANNEL_INDEX_RANGE: dict[str, tuple[int, int, str]] = {
     "maestro": (0, 127, "Maestro channel (a 7-bit data byte; boards have 6 to 24 channels)"),
     "ssc32": (0, 31, "SSC-32 channel"),
     "dynamixel": (0, 252, "Dynamixel id (253 is reserved, 254 the broadcast id)"),
-    "odrive": (0, 63, "ODrive CAN Simple node id (6 bits)"),
-    "cubemars": (0, 0x7FF, "CubeMars motor id (the 11-bit standard CAN id)"),
+    "odrive": (0, 62, "ODrive CAN Simple node id (6 bits; 63 = 0x3F is the \"unaddressed\" id of firmware 0.6 "
+               "and later, which nodes without an id of their own take: it is no one node's)"),
+    "cubemars": (1, 255, "CubeMars motor id (a motor's MIT reply carries its id in one byte, so a larger id never "
+                 "matches a reply; 0 is the replies' master id)"),
 }
 
 
@@ -367,8 +369,10 @@ class OutputConfig(Section):
         "from max_speed at start as a second, on-device speed limit (-1 = not written: other series)")
     counts_per_turn: int = Field(4096, gt=0, description="dynamixel: position counts per turn (X series 4096)")
     status_period_s: float = Field(
-        0.5, ge=0, le=10, description="dynamixel: read every servo's Hardware Error Status this often; a hardware "
-        "error or status_misses silent reads in a row is a device fault (reported, reconnected); 0 = send only")
+        0.5, ge=0, le=10, description="dynamixel: read every servo's Hardware Error Status this often; a servo's "
+        "hardware error, or status_misses silent reads in a row, is reported (the others go on), every servo "
+        "silent is a device fault (reported, reconnected); maestro: read its error register (Get Errors) this often, set bits reported; "
+        "0 = send only")
     status_timeout_ms: float = Field(10.0, gt=0, le=200, description="dynamixel: wait at least this long for the replies (longer when their wire time is)")
     status_misses: int = Field(3, ge=1, le=100, description="dynamixel: silent reads in a row that make a fault")
     hardware_error_address: int = Field(
@@ -381,10 +385,12 @@ class OutputConfig(Section):
         description="cubemars: firmware ranges p_max rad, v_max rad/s, t_max N m, kp_max, kd_max (AK70-10)")
     reply_timeout_s: float = Field(
         1.0, ge=0, le=10, description="cubemars: a motor in motor mode that answers none of its commands for this "
-        "long is a device fault (reported, reconnected: motor mode entered again); 0 = don't check")
+        "long is reported (the others go on); every motor silent, or one answering again, is a device fault "
+        "(reported, reconnected: motor mode entered again); 0 = don't check")
     heartbeat_timeout_s: float = Field(
-        1.0, ge=0, le=10, description="odrive: a node silent this long, reporting an axis error, or out of closed "
-        "loop this long after enable is a device fault (reported, reconnected); 0 = don't read heartbeats")
+        1.0, ge=0, le=10, description="odrive: a node out of closed loop this long after enable is a device fault "
+        "(reported, reconnected); a node silent this long, or reporting an axis error, is reported and the others "
+        "go on (every node: a device fault); 0 = don't read heartbeats")
     host: str = Field("127.0.0.1", description="network sinks: address to send to / bind")
     udp_port: int | None = Field(None, gt=0, lt=65536, description="vmc: UDP port (default 39539)")
     tcp_port: int | None = Field(None, ge=0, lt=65536, description="websocket: TCP port (default 8479; 0 = any free)")
@@ -481,7 +487,7 @@ _HW_KEYS = ("port", "baudrate", "channels", "queue", "rate_hz", "hold_s", "watch
             "ease_fraction", "estop_input", "estop_input_mode")
 _CAN_KEYS = _HW_KEYS + ("interface",)
 OUTPUT_KEYS: dict[str, tuple[str, ...]] = {
-    "maestro": _HW_KEYS + ("protocol", "device_number"),
+    "maestro": _HW_KEYS + ("protocol", "device_number", "status_period_s"),
     "ssc32": _HW_KEYS + ("group_time_ms",),
     "dynamixel": _HW_KEYS + ("goal_address", "torque_address", "profile_velocity_address", "counts_per_turn",
                              "status_period_s", "status_timeout_ms", "status_misses", "hardware_error_address"),

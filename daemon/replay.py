@@ -814,6 +814,9 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         row = ", ".join(f"{k} {st[k]}" for k in keys) or "-"
         if st.get("errors") and st.get("last_error"):  # (why: a port held by a running daemon, ...)
             row += f"; last error: {st['last_error']}"
+        if st.get("device_faults"):  # (a servo in hardware error, a Maestro's error bits: the link went on)
+            row += f"; device faults {st['device_faults']}, " + (f"at the end: {st['device_fault']}"
+                                                               if st.get("device_fault") else "none at the end")
         rows.append((f"sink {name}", row))
     if run.extra.get("estop"):  # (mocapd estop, SIGUSR1, the page: its outputs ended in their safe-off)
         rows.append(("e-stop", f"latched ({run.extra['estop']}) at the end: the outputs were off"))

@@ -181,37 +181,117 @@ def test_healthy_servos_are_read_and_commanded(bus):
     assert wait_for(lambda: set(bus.torque.values()) == {0})
 
 
-def test_hardware_error_is_reported_and_retried_until_the_servo_is_rebooted(bus):
+def test_one_servos_hardware_error_is_reported_and_the_others_go_on(bus, caplog):
+    """A hardware error of one servo (it has switched its own torque off) reconnected the whole
+    chain, again and again until the servo was rebooted: every other servo was re-enabled and
+    ramped from where it was each time. Now the servo is named with its error (once, in the
+    log; in stats as the sink's device_fault while it lasts), the others keep being driven on
+    the same connection, and mocapd does not switch it on again by itself: rebooted by a
+    person, it stays off until an e-stop clear, which enables every servo."""
     s = sink_on(bus, status_timeout_ms=200.0)
     try:
         t = run(s, 0.0, 0.6)
         bus.overheat(2)
-        t = run(s, t, 0.6)
+        with caplog.at_level("WARNING"):
+            t = run(s, t, 1.6)  # three health reads after the fault
         st = s.stats()
-        assert not st["connected"] and st["errors"] >= 1
-        assert "Dynamixel id 2: hardware error (overheating)" in s.last_error
-        t = run(s, t, 2.0)
-        assert s.stats()["errors"] >= 2  # retried, still faulted
-        bus.hw_error[2] = 0  # rebooted by a person
-        t = run(s, t, 4.0)
-        assert s.stats()["connected"]
-        assert wait_for(lambda: bus.torque[2] == 1)  # the reconnect switched its torque on again
+        assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, s.last_error
+        assert st["device_faults"] == 1
+        assert st["device_fault"].startswith("Dynamixel id 2: hardware error (overheating)"), st["device_fault"]
+        said = [r.getMessage() for r in caplog.records if "Dynamixel id 2" in r.getMessage()]
+        assert len(said) == 1 and "the other servos go on" in said[0], said
+        assert f"sink {s.name}: " in _status_of(s) and "; device fault: Dynamixel id 2: hardware error" in _status_of(s)
+        sent = {i: len(g) for i, g in bus.goals.items()}
+        t = run(s, t, 0.5)
+        assert wait_for(lambda: all(len(bus.goals[i]) >= sent[i] + 40 for i in (1, 3)))
+        assert bus.torque == {1: 1, 2: 0, 3: 1}  # (no Torque Enable again: a reconnect would send one)
+        bus.hw_error[2] = 0  # rebooted by a person: its torque stays off
+        t = run(s, t, 1.1)
+        assert bus.torque[2] == 0 and s.stats()["reconnects"] == 0
+        assert "id 2: no hardware error now (rebooted)" in s.stats()["device_fault"]
+        assert "mocapd estop --clear" in s.stats()["device_fault"]
+        s.estop("test")
+        t = run(s, t, 0.3)
+        assert wait_for(lambda: set(bus.torque.values()) == {0})
+        s.latch.clear()
+        t = run(s, t, 1.1)
+        assert wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 1})  # the clear enabled every servo
+        assert s.stats()["device_fault"] == "" and s.stats()["device_faults"] == 1
     finally:
         s._shutdown(0.1)
 
 
-def test_a_silent_servo_is_a_fault_after_status_misses_reads(bus):
-    """... and the fault names what to check, a Status Return Level of 0 too (such a servo answers
-    no read: every status read faulted and reconnected the chain, for ever) with the key that
-    stops the reads."""
+def _status_of(sink):
+    """What `mocapd status` prints of ``sink`` (its stats through the metrics scrape)."""
+    from prometheus_client import generate_latest
+
+    from mocapd.daemon.metrics import PipelineMetrics, format_status, parse_exposition
+
+    m = PipelineMetrics(lambda: {"sinks": {sink.name: sink.stats()}})
+    line = [ln for ln in format_status(parse_exposition(generate_latest(m.registry).decode())).splitlines()
+            if ln.startswith(f"sink {sink.name}: ")]
+    assert len(line) == 1
+    return line[0]
+
+
+def test_a_servo_still_in_error_at_an_estop_clear_stays_reported(bus):
+    s = sink_on(bus, status_timeout_ms=200.0)
+    try:
+        t = run(s, 0.0, 0.6)
+        bus.overheat(3)
+        t = run(s, t, 0.6)
+        s.estop("test")
+        t = run(s, t, 0.3)
+        s.latch.clear()
+        t = run(s, t, 1.1)
+        st = s.stats()
+        assert st["connected"] and st["reconnects"] == 0
+        assert st["device_fault"].startswith("Dynamixel id 3: hardware error (overheating)")
+        assert bus.torque == {1: 1, 2: 1, 3: 0}  # (the fake refuses torque on, as the servo does)
+    finally:
+        s._shutdown(0.1)
+
+
+def test_a_silent_servo_is_reported_after_status_misses_reads_and_the_others_go_on(bus, caplog):
+    """... named with what to check, a Status Return Level of 0 too (such a servo answers no
+    read) with the key that stops the reads. One silent servo reconnected the whole chain every
+    1.5 s to 5 s, for as long as it was silent, each time re-enabling and ramping the others:
+    now it is the sink's device_fault and the others go on. When it answers again (its power
+    back: its torque is off) the chain is enabled again, by one reconnect."""
     bus.silent.add(3)
     s = sink_on(bus, status_misses=3)
     try:
-        run(s, 0.0, 0.9)  # reads at 0 and 0.5: two misses
-        assert s.stats()["errors"] == 0
-        run(s, 0.9, 0.3)  # the third
-        assert "Dynamixel id 3: no status reply to 3 reads in a row" in s.last_error
-        assert "Status Return Level" in s.last_error and "status_period_s = 0" in s.last_error
+        t = run(s, 0.0, 0.9)  # reads at 0 and 0.5: two misses
+        assert s.stats()["device_fault"] == "" and s.stats()["errors"] == 0
+        with caplog.at_level("WARNING"):
+            t = run(s, t, 1.6)  # the third, and more
+        st = s.stats()
+        assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, s.last_error
+        assert st["device_fault"].startswith("Dynamixel id 3: no status reply to 3 reads in a row")
+        assert "Status Return Level" in st["device_fault"] and "status_period_s = 0" in st["device_fault"]
+        assert st["device_faults"] == 1
+        assert len([r for r in caplog.records if "id 3: no status reply" in r.getMessage()]) == 1
+        sent = len(bus.goals[1])
+        t = run(s, t, 0.3)
+        assert wait_for(lambda: len(bus.goals[1]) >= sent + 25)
+        bus.silent.clear()
+        bus.torque[3] = 0  # (its power back)
+        t = run(s, t, 1.2)
+        st = s.stats()
+        assert st["connected"] and st["reconnects"] == 1 and "id 3 answers again" in s.last_error
+        assert st["device_fault"] == "" and wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 1})
+    finally:
+        s._shutdown(0.1)
+
+
+def test_a_chain_of_which_no_servo_answers_is_a_fault(bus):
+    bus.silent.update({1, 2, 3})
+    s = sink_on(bus, status_misses=3)
+    try:
+        run(s, 0.0, 1.05)  # the third read at 1.0 s
+        assert not s.stats()["connected"] and s.stats()["errors"] >= 1
+        assert "no servo answered 3 status reads in a row" in s.last_error
+        assert "baud rate" in s.last_error and "Status Return Level" in s.last_error
     finally:
         s._shutdown(0.1)
 
@@ -220,8 +300,9 @@ def test_a_servo_that_stays_silent_is_retried_with_a_growing_backoff(bus):
     """The back-off reset after 1 s of sending, but a silent servo takes 3 x 0.5 s to be
     found, so the reset always won: retried every 0.1 s for ever, its torque switched on
     again each time (audit). A connection now counts as healthy only after running clean
-    for longer than its driver needs to find the fault."""
-    bus.silent.add(3)
+    for longer than its driver needs to find the fault. (A chain silent as a whole: one
+    silent servo of several is reported, the others go on.)"""
+    bus.silent.update({1, 2, 3})
     s = sink_on(bus, status_misses=3)
     waits = []
     orig = s._lost

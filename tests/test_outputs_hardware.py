@@ -627,7 +627,7 @@ def test_limits_the_wire_cannot_carry_are_config_errors(kind, update):
     chans = channels(kind, 1)
     chans = [chans[0].model_copy(update=update)]
     cfg = OutputConfig(kind=kind, port="loop://" if kind != "odrive" else "v", interface="virtual", channels=chans)
-    with pytest.raises(ConfigError, match="cannot be sent|is outside"):
+    with pytest.raises(ConfigError, match="cannot be sent|is outside|index = .* is out of"):
         build_sinks([cfg])
 
 
@@ -763,10 +763,10 @@ def test_spy_url_hexdumps_the_wire_of_a_tty(tmp_path):
         assert s.connected, s.last_error
         s.driver.close()
         got, end = b"", time.monotonic() + 2.0
-        while len(got) < 10 and time.monotonic() < end:  # Set Speed, Get Position, the target (a pty may split them)
-            if select.select([master], [], [], 0.1)[0]:
+        while len(got) < 11 and time.monotonic() < end:  # Set Speed, Get Position, the target and Get
+            if select.select([master], [], [], 0.1)[0]:  # Errors behind it (a pty may split them)
                 got += os.read(master, 64)
-        assert got == bytes.fromhex("87 02 01 00 90 02 84 02 70 2E")  # the device end got it (nothing answered)
+        assert got == bytes.fromhex("87 02 01 00 90 02 84 02 70 2E A1")  # the device end got it (nothing answered)
     finally:
         os.close(master)
         os.close(slave)

@@ -605,12 +605,22 @@ class Driver:
         # set by read_positions when the device answered nothing at all (no byte on a port where a
         # device would answer): what to check, added to the sink's "no valid position" warning
         self.silence_hint: str | None = None
+        # faults the device reports of a part of the rig while the link goes on (a Dynamixel servo
+        # in hardware error, a Maestro's error register): {key: what}, in the sink's stats as
+        # device_fault while they last; device_fault_reports counts each one found
+        self.device_faults: dict = {}
+        self.device_fault_reports = 0
 
     def validate(self) -> None:
         """Encode min, neutral and max once: limits the wire cannot carry (or would not take as a
         position: :func:`~mocapd.daemon.config.command_range`) are a ConfigError now, not later."""
-        from mocapd.daemon.config import command_range
+        from mocapd.daemon.config import CHANNEL_INDEX_RANGE, command_range
 
+        lo, hi, what = CHANNEL_INDEX_RANGE.get(self.kind, (-math.inf, math.inf, ""))
+        for c in self.channels:  # (a config file's are refused at load, by the same table)
+            if not lo <= c.index <= hi:
+                raise ConfigError(f"output {self.cfg.sink_name}: channel {c.name!r} index = {c.index} is out of "
+                                  f"{lo}..{hi}: a {self.kind} channel index is the {what}")
         for c in self.channels:
             r = command_range(self.kind, c.unit, getattr(self.cfg, "counts_per_turn", 0))
             for attr in ("min", "neutral", "max") if r is not None else ():
@@ -711,7 +721,102 @@ class Driver:
 
 
 class MaestroDriver(Driver):
+    """Targets per channel; with ``status_period_s`` > 0 the Maestro's error register is read
+    (Get Errors) at each connection and that often (:meth:`poll_status`)."""
+
     kind = "maestro"
+
+    def __init__(self, cfg, config_dir=None):
+        super().__init__(cfg, config_dir)
+        self._errors_seen = 0  # the error bits reported so far (each warned of the first time)
+        self._errors_silent_said = False
+        self._reset_errors()
+
+    def _reset_errors(self) -> None:
+        self._errors_due: float | None = None  # sink time of the next Get Errors (None: at the next poll)
+        self._errors_asked: float | None = None  # sink time of the one whose reply is awaited
+        self._errors_buf = b""
+
+    def open(self):
+        super().open()
+        self._reset_errors()
+
+    def _errors_period(self) -> float:
+        if self.link.loopback:  # (loop:// hands back the request itself)
+            return 0.0
+        return float(getattr(self.cfg, "status_period_s", 0.0))
+
+    def send(self, commands, now):
+        """The tick's frame, and behind it, every ``status_period_s`` (and with the first frame of
+        a connection), Get Errors: one write, admitted as one by :class:`LatestWins` (a request
+        written apart went out behind a backlog the frames wait for). Its reply is not waited
+        for: :meth:`poll_status` reads it at a later tick, so a tick waits for nothing."""
+        frame = self.encode(commands)
+        period = self._errors_period()
+        ask = period > 0 and self._errors_asked is None and (self._errors_due is None or now >= self._errors_due)
+        if ask:
+            self.link.read_available()  # (a reply later than its wait: stale, not this one's)
+            frame += maestro.get_errors(self.cfg.protocol or "compact", self.cfg.device_number)
+        if not self.backlog.admit(len(frame), now):
+            return False
+        self.link.write(frame)
+        if ask:
+            self._errors_asked, self._errors_due = now, now + period
+        return True
+
+    def poll_status(self, now):
+        """The reply to the last Get Errors (:meth:`send`), when it is in: what the Maestro sends
+        back is only ever the replies asked for, so the next two bytes are the error
+        register's. Set bits are reported (:meth:`_errors_reply`), never a fault: reconnecting
+        clears none of them. A reply not in ``status_period_s`` after its request: the Maestro
+        answers nothing (a TX-only wire, or its USB port in a UART serial mode), said once."""
+        period = self._errors_period()
+        if period <= 0:
+            return
+        if self._errors_asked is not None:
+            self._errors_buf += self.link.read_available()
+            if len(self._errors_buf) >= 2:
+                self._errors_reply(self._errors_buf[:2])
+                self._errors_asked, self._errors_buf = None, b""
+            elif now - self._errors_asked >= period:
+                self._errors_asked, self._errors_buf = None, b""
+                if not self._errors_silent_said:
+                    self._errors_silent_said = True
+                    log.info("output %s: the Maestro did not answer Get Errors (no reply wire, or its USB port in a "
+                             "UART serial mode?): its error register is not known; status_period_s = 0 stops "
+                             "asking", self.cfg.sink_name)
+
+    def _await_errors_reply(self) -> None:
+        """A Get Errors whose reply has not been read yet: wait for it (before a position read,
+        whose reply would otherwise begin with its two bytes)."""
+        if self._errors_asked is None:
+            return
+        end = time.monotonic() + 1.5 * 4 * 10 / self.baudrate + REPLY_LATENCY_S
+        while len(self._errors_buf) < 2:
+            late = time.monotonic() >= end
+            self._errors_buf += self.link.read_available()
+            if late:
+                break
+            time.sleep(0.0002)
+        if len(self._errors_buf) >= 2:
+            self._errors_reply(self._errors_buf[:2])
+        self._errors_asked, self._errors_buf = None, b""
+
+    def _errors_reply(self, reply: bytes) -> None:
+        """The error register (low byte first; the read cleared it): each set bit by name in
+        :attr:`device_faults` until a read finds none, counted, and warned of the first time
+        it is seen (its repeats at debug)."""
+        bits = reply[0] | reply[1] << 8
+        if not bits:
+            self.device_faults.pop("errors", None)
+            return
+        what = maestro.describe_errors(bits)
+        self.device_faults["errors"] = f"Maestro errors 0x{bits:04x}: {what}"
+        self.device_fault_reports += 1
+        new, self._errors_seen = bits & ~self._errors_seen, self._errors_seen | bits
+        hints = "; ".join(dict.fromkeys(h for b, h in MAESTRO_ERROR_HINTS.items() if bits >> b & 1))
+        log.log(logging.WARNING if new else logging.DEBUG, "output %s: the Maestro reports %s (its error register "
+                "0x%04x, cleared by the read)%s", self.cfg.sink_name, what, bits, f": {hints}" if hints else "")
 
     def encode(self, commands):
         q = maestro.us_to_quarter(commands)
@@ -743,6 +848,7 @@ class MaestroDriver(Driver):
         (which bytes belong to which channel is then unknown)."""
         if self.link.loopback:  # no device answers on loop://: a kind without feedback there
             return None
+        self._await_errors_reply()
         proto = self.cfg.protocol or "compact"
         ask = b"".join(maestro.get_position(int(c), proto, self.cfg.device_number) for c in self.index)
         n = 2 * len(self.index)
@@ -770,6 +876,19 @@ class MaestroDriver(Driver):
         zeros = np.zeros(len(self.channels), dtype=np.int64)
         self.link.write(maestro.encode_targets(self.cfg.protocol or "compact", self.index, zeros,
                                                self.cfg.device_number))
+
+
+# what to check per Maestro error bit (user's guide, "Errors")
+MAESTRO_ERROR_HINTS = {
+    0: "signal error: a byte's stop bit was not where expected (baudrate differs from the Maestro's, or wiring)",
+    1: "overrun: the Maestro's UART lost bytes",
+    2: "RX buffer full: bytes lost (commands sent faster than it takes them: rate_hz, channels, baudrate)",
+    3: "CRC error: the Maestro has CRC enabled (Serial Settings), mocapd sends no CRC byte: packets ignored",
+    4: "protocol error: a command it could not parse (a wrong protocol or device_number, or one cut short by "
+       "an e-stop's discard)",
+    5: "timeout: no valid command for the Maestro's serial timeout (Serial Settings)",
+    6: "script error: the Maestro's script", 7: "script error: the Maestro's script",
+    8: "script error: the Maestro's script"}
 
 
 MAESTRO_SILENT = ("the Maestro answered nothing: in a UART serial mode it ignores its USB command port (set "
@@ -821,6 +940,11 @@ class DynamixelDriver(Driver):
         super().__init__(cfg, config_dir)
         self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
         self._present: dict[int, int] | None = None
+        # servos found in hardware error: id -> (state, bits), state "error" (it still reports
+        # one) or "rebooted" (it reports none now: rebooted, its torque off until an enable);
+        # kept across reconnects (poll_status)
+        self._hw_faults: dict[int, tuple[str, int]] = {}
+        self._recheck: set[int] = set()  # faulted servos an enable sent Torque Enable to since
 
     def _counts(self, commands) -> np.ndarray:
         per_unit = {"deg": 1 / 360.0, "rad": 1 / (2 * math.pi), "turns": 1.0}
@@ -856,6 +980,12 @@ class DynamixelDriver(Driver):
         if hold:
             self.link.write(dynamixel.sync_goal_positions(hold, self.cfg.goal_address))
         self.link.write(dynamixel.sync_torque(self.index.tolist(), True, self.cfg.torque_address))
+        # a servo in hardware error refuses it; one rebooted since takes it: the next health read says
+        self._recheck = set(self._hw_faults)
+        # a silent one got it too: its answer after this is no reason to enable the chain again
+        # (still silent, it is reported again after status_misses reads)
+        for key in [k for k in self.device_faults if isinstance(k, tuple) and k[0] == "silent"]:
+            del self.device_faults[key]
 
     def safe_off(self):
         """Sync Write Torque Enable = 0, after the queued packets are discarded. The discard may
@@ -944,10 +1074,15 @@ class DynamixelDriver(Driver):
         return self.cfg.status_misses * self.cfg.status_period_s + self.status_wait_s(len(self.index))
 
     def poll_status(self, now):
-        """Every ``status_period_s``: Sync Read of Hardware Error Status. A servo reporting a hardware
-        error (it has switched its torque off), or silent for ``status_misses`` reads in a row, is a
-        device fault. Waits for the replies at most :meth:`status_wait_s` (a half-duplex bus),
-        after dropping any late reply to the previous read."""
+        """Every ``status_period_s``: Sync Read of Hardware Error Status. A servo silent for
+        ``status_misses`` reads in a row is reported, every servo silent a device fault
+        (:meth:`_silent_servos`). A servo reporting a hardware error
+        (its register non-zero, or the alert bit of its status) has switched its own torque off:
+        it is reported (:meth:`_hardware_error`) and the others go on being driven on the same
+        connection (a fault reconnected the whole chain, again and again until the servo was
+        rebooted, every other servo re-enabled and ramped each time). Waits for the replies at
+        most :meth:`status_wait_s` (a half-duplex bus), after dropping any late reply to the
+        previous read."""
         period = self.cfg.status_period_s
         if period <= 0 or now < self._next_status:
             return
@@ -955,23 +1090,94 @@ class DynamixelDriver(Driver):
         ids = self.index.tolist()
         # (whatever came late after the last read is stale: dropped, not this read's answer)
         got = self._sync_read(self.cfg.hardware_error_address, 1)
+        silent: dict[int, str] = {}  # the servos with status_misses reads in a row without a reading
+        back = []  # servos reported silent that answer again
         for i in ids:
-            if i not in got:
+            err, data = got.get(i, (0, b""))
+            if i not in got or err & 0x7F or not data:
+                # silent, or a reply that is no reading (an error in its status packet, a CRC
+                # error of a noisy bus among them: one reconnected the whole chain at once): a miss
                 self._misses[i] += 1
-                if self._misses[i] >= self.cfg.status_misses:
-                    raise DeviceIOError(f"Dynamixel id {i}: no status reply to {self._misses[i]} reads in a row "
-                                        "(id, baud rate, wiring or power; a servo whose Status Return Level is 0 "
-                                        "answers no read: status_period_s = 0 stops these reads)")
+                if self._misses[i] < self.cfg.status_misses:
+                    continue
+                if i in got:
+                    silent[i] = (f"Dynamixel id {i}: status {dynamixel.describe_status_error(err) or 'without data'} "
+                                 f"on reading address {self.cfg.hardware_error_address}, {self._misses[i]} reads in a "
+                                 "row (a series without the register there: hardware_error_address)")
+                else:
+                    silent[i] = (f"Dynamixel id {i}: no status reply to {self._misses[i]} reads in a row (id, baud "
+                                 "rate, wiring or power; a servo whose Status Return Level is 0 answers no read: "
+                                 "status_period_s = 0 stops these reads)")
                 continue
+            if ("silent", i) in self.device_faults:
+                # (one in hardware error before is not enabled by a reconnect: an e-stop clear does)
+                if i in self._hw_faults:
+                    self.device_faults.pop(("silent", i))
+                else:
+                    back.append(i)
             self._misses[i] = 0
-            err, data = got[i]
-            hw = data[0] if data else 0
-            if hw:
-                raise DeviceIOError(f"Dynamixel id {i}: hardware error ({dynamixel.describe_hardware_error(hw)}); "
-                                    "the servo has switched its torque off: reboot it (power or Reboot instruction)")
-            if err & 0x7F:
-                raise DeviceIOError(f"Dynamixel id {i}: status {dynamixel.describe_status_error(err)} on reading "
-                                    f"address {self.cfg.hardware_error_address}")
+            hw = data[0]
+            if hw or err & dynamixel.ALERT:
+                self._hardware_error(i, hw)
+            elif i in self._hw_faults:
+                self._hardware_error_gone(i)
+        self._silent_servos(silent, back)
+
+    def _silent_servos(self, silent: dict[int, str], back: list[int]) -> None:
+        """Servos without a reading for ``status_misses`` reads in a row: each one reported (in
+        :attr:`device_faults`, warned once) while the others go on (one silent servo reconnected
+        the whole chain, for as long as it was silent, re-enabling and ramping the others each
+        time); all of them is a device fault (the adapter, the baud rate, the bus's power: the
+        sink reconnects). One that answers again (its power back: its torque off, its Profile
+        Velocity unlimited) is a device fault too: the reconnect enables the chain again, from
+        where each servo is; unless it was in hardware error before (:meth:`_hardware_error`:
+        an e-stop clear enables it, however it was rebooted)."""
+        if len(silent) == len(self.index):
+            i, why = next(iter(silent.items()))
+            raise DeviceIOError(f"no servo answered {self._misses[i]} status reads in a row ({why})")
+        for i, why in silent.items():
+            if ("silent", i) not in self.device_faults:
+                self.device_faults[("silent", i)] = why
+                self.device_fault_reports += 1
+                log.warning("output %s: %s; the other servos go on", self.cfg.sink_name, why)
+        for i in back:
+            self.device_faults.pop(("silent", i), None)
+        if back:
+            raise DeviceIOError(f"Dynamixel id {back[0]} answers again after its silence: the chain is enabled "
+                                "again (a servo whose power came back has its torque off)")
+
+    def _hardware_error(self, i: int, hw: int) -> None:
+        """Servo ``i`` reports hardware error bits ``hw`` (0: only the alert bit): in
+        :attr:`device_faults`, warned once per error (not at every read). mocapd never reboots a
+        servo (its cause, heat or overload, may still be there): once a person has (its power),
+        the next enable (an e-stop clear) switches its torque on with the others."""
+        self._recheck.discard(i)
+        if self._hw_faults.get(i) == ("error", hw):
+            return
+        self._hw_faults[i] = ("error", hw)
+        what = dynamixel.describe_hardware_error(hw) if hw else "alert bit set"
+        self.device_faults[i] = (f"Dynamixel id {i}: hardware error ({what}): its torque is off (the servo's own "
+                                 "protection) until it is rebooted (its power) and enabled again (mocapd estop; "
+                                 "mocapd estop --clear)")
+        self.device_fault_reports += 1
+        log.warning("output %s: %s; the other servos go on", self.cfg.sink_name, self.device_faults[i])
+
+    def _hardware_error_gone(self, i: int) -> None:
+        """Servo ``i``, in hardware error before, reports none now. An enable since (an e-stop
+        clear, a reconnect) switched its torque on: it is back. Else it was rebooted (its torque
+        is off after a reboot), and stays off until an enable: mocapd does not switch a servo
+        on by itself while a person may be at it."""
+        if i in self._recheck:
+            self._recheck.discard(i)
+            del self._hw_faults[i]
+            self.device_faults.pop(i, None)
+            log.info("output %s: Dynamixel id %d: no hardware error now; its torque was switched on with the "
+                     "others", self.cfg.sink_name, i)
+        elif self._hw_faults[i][0] == "error":
+            self._hw_faults[i] = ("rebooted", 0)
+            self.device_faults[i] = (f"Dynamixel id {i}: no hardware error now (rebooted): its torque stays off "
+                                     "until an e-stop clear enables it (mocapd estop; mocapd estop --clear)")
+            log.warning("output %s: %s", self.cfg.sink_name, self.device_faults[i])
 
 
 class _CanDriver(Driver):
@@ -1023,9 +1229,10 @@ class OdriveDriver(_CanDriver):
     """Set_Input_Pos per node, and the nodes' heartbeats read every tick.
 
     With ``heartbeat_timeout_s`` > 0 a fault is raised (the sink reports it and reconnects, which
-    asks for closed loop again) when a node reports an axis error, when it is not in closed loop
-    ``heartbeat_timeout_s`` after it was asked to be, or when no heartbeat came from it for that
-    long. Errors are never cleared by mocapd: a latched ODrive error needs a person."""
+    asks for closed loop again) when a node is not in closed loop ``heartbeat_timeout_s`` after
+    it was asked to be. A node reporting an axis error (then sent nothing), or with no
+    heartbeat for that long, is reported while the others go on (:meth:`_axis_errors`).
+    Errors are never cleared by mocapd: a latched ODrive error needs a person."""
 
     kind = "odrive"
 
@@ -1050,6 +1257,14 @@ class OdriveDriver(_CanDriver):
     def frames(self, commands):
         return [(odrive.arbitration_id(int(i), odrive.SET_INPUT_POS), odrive.set_input_pos(float(v)), False)
                 for i, v in zip(self.index, commands, strict=True)]
+
+    def send(self, commands, now):
+        """Set_Input_Pos to every node but those reported in axis error (:meth:`_axis_errors`)."""
+        skip = {k[1] for k in self.device_faults if k[0] == "axis error"}
+        for fid, data, ext in self.frames(commands):
+            if odrive.split_id(fid)[0] not in skip:
+                self.link.write(fid, data, ext)
+        return True
 
     def _state(self, state):
         for i in self.index:
@@ -1176,27 +1391,71 @@ class OdriveDriver(_CanDriver):
                 self.heartbeats[hb.node_id] = hb
                 self._seen[hb.node_id] = now
         where = "ODrive node"
+        errored: dict[int, str] = {}
+        silent: dict[int, str] = {}
+        cleared = []  # (node, what) reported in axis error or silent that are not any more
         for n in self.nodes:
             hb = self.heartbeats.get(n)
             if not self._enabled and hb is not None and hb.axis_state == odrive.AXIS_STATE_CLOSED_LOOP:
                 self._idle_again(n, now)
-            if hb is not None and hb.axis_error:
-                raise DeviceIOError(f"{where} {n} reports axis error 0x{hb.axis_error:08x} ({hb.state_name}); "
-                                    "clear it on the ODrive (odrivetool or Clear_Errors)")
             last = self._seen.get(n, self._since)
             if now - last > self.timeout:
-                raise DeviceIOError(f"{where} {n}: no heartbeat for {now - last:.2f} s (wiring, node id, bitrate "
-                                    "or can.heartbeat_rate_ms; heartbeat_timeout_s = 0 stops reading them)")
+                silent[n] = (f"{where} {n}: no heartbeat for {now - last:.2f} s (wiring, node id, bitrate or "
+                             "can.heartbeat_rate_ms; heartbeat_timeout_s = 0 stops reading them)")
+                continue
+            if ("silent", n) in self.device_faults:
+                self.device_faults.pop(("silent", n))
+                cleared.append((n, "heartbeats again"))
+                continue
+            if hb is not None and hb.axis_error:
+                errored[n] = (f"{where} {n} reports axis error 0x{hb.axis_error:08x} ({hb.state_name}); clear it on "
+                              "the ODrive (odrivetool or Clear_Errors)")
+                continue  # (idle by its own doing: no closed loop to expect of it)
+            if ("axis error", n) in self.device_faults:
+                self.device_faults.pop(("axis error", n))
+                cleared.append((n, "axis error cleared"))
+                continue
             if (self._enabled and hb is not None and hb.axis_state != odrive.AXIS_STATE_CLOSED_LOOP
                     and now - self._since > self.timeout):
                 raise DeviceIOError(f"{where} {n} is in {hb.state_name}, not closed loop, "
                                     f"{now - self._since:.2f} s after it was asked")
+        self._axis_errors(errored, silent, cleared)
+
+    def _axis_errors(self, errored: dict[int, str], silent: dict[int, str],
+                     cleared: list[tuple[int, str]]) -> None:
+        """Nodes reporting an axis error (the ODrive has idled the axis itself): each reported in
+        :attr:`device_faults` (warned once per error) while the others go on being driven (one
+        node's error reconnected the whole bus, again and again while it was latched, the other
+        nodes almost uncommanded meanwhile); every node in error is a device fault. A node in
+        error is sent no Set_Input_Pos (:meth:`send`): a person at it (odrivetool over USB)
+        who clears the error and asks for closed loop gets no stream of targets from elsewhere.
+        mocapd never clears an ODrive error: one a person has cleared is a device fault, so the
+        reconnect asks it for closed loop again, ramped from where each axis is (under an
+        e-stop the clear's enable does that). A node silent for ``heartbeat_timeout_s`` is
+        reported the same way (still sent its targets), and when its heartbeats come back (its
+        power back: idle) the sink reconnects the same way. Every node silent or in error is a
+        device fault."""
+        if errored or silent:
+            if len(set(errored) | set(silent)) == len(self.nodes):
+                raise DeviceIOError(next(iter({**silent, **errored}.values())))
+        for key, found in (("axis error", errored), ("silent", silent)):
+            for n, why in found.items():
+                if key == "silent" and ("silent", n) in self.device_faults:
+                    continue  # (its message counts the seconds: warned once)
+                if self.device_faults.get((key, n)) != why:
+                    self.device_faults[(key, n)] = why
+                    self.device_fault_reports += 1
+                    log.warning("output %s: %s; the other nodes go on", self.cfg.sink_name, why)
+        if cleared and self._enabled:
+            n, what = cleared[0]
+            raise DeviceIOError(f"ODrive node {n}: {what}: closed loop is asked for again")
 
 
 class CubemarsDriver(_CanDriver):
     """MIT commands per motor. A motor answers every frame it gets with its state; with
     ``reply_timeout_s`` > 0 one in motor mode that answers none for that long (no power, a
-    wrong id or bitrate) is a fault: the sink reports it and reconnects, which enters motor
+    wrong id or bitrate) is reported while the others go on, and when it answers again (or
+    when all are silent) it is a fault: the sink reports it and reconnects, which enters motor
     mode again (a motor back from a power loss is in rest mode, limp, and ignores commands)."""
 
     kind = "cubemars"
@@ -1223,29 +1482,53 @@ class CubemarsDriver(_CanDriver):
         return max(self.timeout, 0.0)
 
     def poll_status(self, now):
-        """The replies since the last tick (read and dropped, so none go stale); in motor mode a
+        """The replies since the last tick (read and dropped, so none go stale). In motor mode a
         motor none came from for ``reply_timeout_s``, or that did not answer enter motor mode
-        (:meth:`read_positions`) that long ago, is a DeviceIOError."""
+        (:meth:`read_positions`) that long ago, is silent: reported (:attr:`device_faults`,
+        warned once) while the others go on (one silent motor reconnected the whole bus every
+        ~0.6 s, entering motor mode again and ramping the others each time); every motor
+        silent is a DeviceIOError. A silent one that answers now (back from a power loss: in
+        rest mode, limp, ignoring commands), or one that answers commands but not the enter, is
+        a DeviceIOError too: the reconnect enters motor mode from where each motor is."""
         frames = self.link.receive(None)
         if self.timeout <= 0 or not self._enabled:
             return
         if self._since is None:
             self._since = now
-        # a motor that did not answer enter motor mode did not get it (off, or booting): it ignores
-        # the commands, and answers them once it is up in rest mode, so its silence ends
-        late = sorted(set(self.ids) - self._answered) if self._answered is not None else []
-        if late and now - self._since > self.timeout:
-            raise DeviceIOError(f"CubeMars motor {late[0]}: no reply to enter motor mode (power, motor id, CAN "
-                                "bitrate): it ignores commands until it gets one")
         for m in frames:
             r = None if m.is_extended_id or m.is_remote_frame else cubemars.unpack_reply(bytes(m.data), self.ranges)
             if r is not None and r[0] in self.ids:
                 self._seen[r[0]] = now
+        # a motor that did not answer enter motor mode did not get it (off, or booting): it ignores
+        # the commands, and answers them once it is up in rest mode, so its silence ends
+        late = set(self.ids) - self._answered if self._answered is not None else set()
+        silent: dict[int, str] = {}
+        back = []
         for i in self.ids:
             last = max(self._seen.get(i, self._since), self._since)
-            if now - last > self.timeout:
-                raise DeviceIOError(f"CubeMars motor {i}: no reply to its commands for {now - last:.2f} s (power, "
-                                    "motor id, CAN bitrate; reply_timeout_s = 0 stops checking)")
+            if i in late and now - self._since > self.timeout:
+                if self._seen.get(i, -math.inf) >= self._since:  # up now, in rest mode: it needs the enter
+                    back.append(i)
+                else:
+                    silent[i] = (f"CubeMars motor {i}: no reply to enter motor mode (power, motor id, CAN bitrate): "
+                                 "it ignores commands until it gets one")
+            elif now - last > self.timeout:
+                silent[i] = (f"CubeMars motor {i}: no reply to its commands for {now - last:.2f} s (power, motor "
+                             "id, CAN bitrate; reply_timeout_s = 0 stops checking)")
+            elif ("silent", i) in self.device_faults:
+                back.append(i)
+        if len(silent) == len(self.ids):
+            raise DeviceIOError(next(iter(silent.values())))
+        for i, why in silent.items():
+            if ("silent", i) not in self.device_faults:
+                self.device_faults[("silent", i)] = why
+                self.device_fault_reports += 1
+                log.warning("output %s: %s; the other motors go on", self.cfg.sink_name, why)
+        for i in back:
+            self.device_faults.pop(("silent", i), None)
+        if back:
+            raise DeviceIOError(f"CubeMars motor {back[0]} answers again (back from a power loss it is in rest "
+                                "mode, limp): motor mode is entered again")
 
     def frames(self, commands):
         return [(int(i), cubemars.pack_command(float(v), 0.0, self.cfg.mit_kp, self.cfg.mit_kd, 0.0, self.ranges),
@@ -1277,6 +1560,7 @@ class CubemarsDriver(_CanDriver):
         for i in self.index:
             self.link.write(int(i), cubemars.ENTER_MOTOR_MODE)
         self._enabled, self._since, self._answered = True, None, None
+        self.device_faults.clear()  # (the silent ones got the enter too: poll_status says again)
 
     def read_positions(self):
         """The motors answer the enter-motor-mode command (sent by :meth:`enable`) with their
