@@ -177,6 +177,7 @@ class FakeOakWorld:
         self.lens = "Perspective"      # the calibrated lens model of CAM_A ("Fisheye": 4 coefficients)
         self.search_ms: float | None = None  # depthai's search time for a named device, once read
         self.searches: list[float] = []      # the search time of each Device(name) that found none
+        self.clock_reads: list[int] = []     # the host monotonic ns of each dai.Clock.now()
 
     def unplug(self):
         self.plugged = False
@@ -250,7 +251,14 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
     class Clock:
         @staticmethod
         def now():
-            return datetime.timedelta(seconds=time.monotonic()) + world.clock_offset
+            host_ns = time.monotonic_ns()
+            world.clock_reads.append(host_ns)
+            return Clock.at(host_ns)
+
+        @staticmethod
+        def at(host_ns: int) -> datetime.timedelta:
+            """depthai's clock at a moment of the host's (monotonic ns): its µs, shifted."""
+            return datetime.timedelta(microseconds=host_ns // 1000) + world.clock_offset
 
     dai.Clock = Clock
 
@@ -427,6 +435,9 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
             self.running = False
             self._seq = {}
             self._next = {}
+            #: (output kind, seq) -> when that frame was taken, in host monotonic ns (the
+            #: truth a driver's conversion of the frame's depthai timestamp is checked against)
+            self.exposed_ns: dict[tuple[str, int], int] = {}
 
         def create(self, cls):
             n = cls(self)
@@ -442,6 +453,7 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
             self._gen = world.generation
             self.running = True
             world.pipelines_started += 1
+            self.started_ns = time.monotonic_ns()
 
         def isRunning(self):
             return self.running and world.generation == self._gen
@@ -471,7 +483,9 @@ def make_fake_depthai(world: FakeOakWorld) -> types.ModuleType:
             self._next[id(out)] = max(due + period, time.monotonic() - period)
             seq = self._seq.get(id(out), 0)
             self._seq[id(out)] = seq + 1
-            ts = Clock.now() - datetime.timedelta(milliseconds=2)
+            host_ns = time.monotonic_ns()
+            ts = Clock.at(host_ns) - datetime.timedelta(milliseconds=2)  # taken 2 ms before
+            self.exposed_ns[(out.kind, seq)] = host_ns - 2_000_000      # the same moment, host clock
             w, h = out.size
             if out.kind == "depth":
                 data = np.full((h, w), world.depth_mm, np.uint16)

@@ -43,7 +43,6 @@ def test_oak_pipeline_shape_calibration_depth_and_clock(oak, platform):
     cfg = CameraConfig(name="oak", kind="oak", width=320, height=240, fps=40, depth=True)
     with open_camera(cfg) as cam:
         frames = [f for f in (cam.read(1.0) for _ in range(5)) if f is not None]
-        now = time.monotonic_ns()
     p = oak.last_pipeline
     colour = [n for n in p.nodes if type(n).__name__ == "Camera" and n.socket == "CAM_A"][0]
     out = colour.outputs[0]
@@ -66,9 +65,21 @@ def test_oak_pipeline_shape_calibration_depth_and_clock(oak, platform):
     # stereo depth aligned to colour, in metres
     assert f.depth_m is not None and f.depth_m.shape == (240, 320)
     assert np.allclose(f.depth_m, oak.depth_mm / 1000)
-    # device timestamps converted to the host monotonic clock (the frame was taken ~2 ms before)
-    assert 0 <= now - f.timestamp_ns < 0.3e9
-    assert f.meta["device_seq"] == 4
+    # the device's sequence numbers, each with its own frame (the fake draws a bar at column
+    # 5 * seq); a thread held up between reads may skip some, as a device's queue does
+    seqs = [g.meta["device_seq"] for g in frames]
+    assert seqs == sorted(set(seqs)), seqs
+    for g, seq in zip(frames, seqs, strict=True):
+        assert g.image_bgr[0, (seq * 5) % 320, 0] == 255 and g.image_bgr[0, (seq * 5 + 1) % 320, 0] == 30
+    # device timestamps converted to the host monotonic clock: the moment the frame was taken
+    # (2 ms before depthai handed it over), to depthai's µs, less the error of the offset
+    # measured once the pipeline started (the host clock read, then depthai's: at most the time
+    # from the start to that read; a loaded machine that holds the thread there widens it)
+    reads = [t for t in oak.clock_reads if t >= p.started_ns]
+    assert reads, "the offset to depthai's clock was not measured after the pipeline started"
+    slack = reads[0] - p.started_ns + 1000
+    taken = p.exposed_ns[("color", seqs[-1])]
+    assert taken - slack < f.timestamp_ns < taken + 1000, (f.timestamp_ns - taken, slack)
 
 
 def test_oak_without_depth_and_unknown_device(oak):
