@@ -531,24 +531,39 @@ def test_the_docs_quote_the_copies_and_the_stall_limit_the_code_uses():
     assert f"{LatestWins(SerialLink('x', 9600)).stall_s:.2f} s at 9600" in docs
 
 
-def test_a_reply_wait_counts_the_bytes_queued_ahead_of_its_request():
+class SleepingClock(Clock):
+    """A :class:`Clock` that a sleep moves on (the time a wait waits, with none of it real)."""
+
+    def sleep(self, s: float) -> None:
+        self.t += max(0.0, s)
+
+
+def test_a_reply_wait_counts_the_bytes_queued_ahead_of_its_request(monkeypatch):
     """A status read or a position query written behind a backlog: its reply cannot start before
     the queue ahead has gone out, so the wait is the reply's own plus that wire time (a servo
-    counted silent when it was not). Real time: the line drains 500 queued bytes at 2500 B/s
-    (0.2 s); the query's own timeout is 10 ms; nothing answers."""
-    dev = SlowUart("ahead", time.monotonic, bytes_per_s=2500)
+    counted silent when it was not). The line drains 500 queued bytes at 2500 B/s (0.2 s); the
+    query's own timeout is 10 ms; nothing answers. On a simulated clock that the query's waits
+    move on (a loaded machine's late wake-ups took it past the bound on the real one)."""
+    from types import SimpleNamespace
+
+    from mocapd.drivers.outputs import hardware
+
+    clock = SleepingClock()
+    monkeypatch.setattr(hardware, "time", SimpleNamespace(monotonic=clock, sleep=clock.sleep))
+    dev = SlowUart("ahead", clock, bytes_per_s=2500)
     link = SerialLink("slowuart://ahead", baudrate=25000)  # 2500 bytes/s at 10 bits a byte
     link.open()
     try:
         dev.queue += bytes(500)
-        t0 = time.monotonic()
+        t0 = clock()
         assert link.query(b"?", 0.01, lambda b: True) == b""
-        waited = time.monotonic() - t0
-        assert waited >= 0.19, waited  # 0.01 + 500 * 10 / 25000 = 0.21 s
-        t0 = time.monotonic()
-        dev.run_dry()
+        waited = clock() - t0
+        assert 0.21 <= waited < 0.211, waited  # 0.01 + 500 * 10 / 25000 = 0.21 s
+        dev.drain()
+        assert not dev.queue  # (the line sent it all meanwhile, the request too)
+        t0 = clock()
         link.query(b"?", 0.01, lambda b: True)  # nothing ahead: its own 10 ms
-        assert time.monotonic() - t0 < 0.19
+        assert 0.01 <= clock() - t0 < 0.011, clock() - t0
     finally:
         link.close()
 
