@@ -520,7 +520,11 @@ def test_websocket_stalled_default_client_gets_few_stale_poses():
     reading while 300 poses are published, then reads again: it gets at most a couple of dozen
     stale poses before the newest (not the whole backlog the kernel and library buffers could
     hold: ~1 KB compressed poses, Linux's doubled SO_SNDBUF, the client's own receive buffer),
-    and fresh ones after; a fast client alongside gets every pose."""
+    and fresh ones after; a fast client alongside gets every pose. Each pose is published once
+    the fast client has the one before (at most 100 a second): a pose published while the last
+    is still on its way replaces it (latest wins), which a loaded machine that holds up the
+    server's thread or the fast reader's for two intervals does by itself (288 of 302, once);
+    held up by the stalled client, the fast one would wait for its pose here in vain."""
     from websockets.sync.client import connect
 
     s = ws_sink(queue=1024)
@@ -538,11 +542,12 @@ def test_websocket_stalled_default_client_gets_few_stale_poses():
             th = _read_seqs(fast, got, stop)
             s.submit(make_pose(aa, seq=0))
             assert json.loads(slow.recv(timeout=2))["seq"] == 0
+            assert wait_for(lambda: got == [0], 5.0)
             last = 300
             for i in range(1, last + 1):  # ~3 s at 100 Hz; the slow client does not read
                 s.submit(make_pose(aa, seq=i))
                 time.sleep(0.01)
-            assert wait_for(lambda: got and got[-1] == last, 5.0)
+                assert wait_for(lambda i=i: got[-1] == i, 5.0), f"the fast client was held up at pose {i}"
             time.sleep(0.3)  # let every buffer that will fill, fill
             stale = []
             while (seq := json.loads(slow.recv(timeout=2))["seq"]) != last:
@@ -556,11 +561,8 @@ def test_websocket_stalled_default_client_gets_few_stale_poses():
         stop.set()
         s.stop(1.0)
     assert len(stale) <= 25, f"{len(stale)} stale poses after the stall (first seq {stale[0]})"
-    # the fast client got the poses in order, the stalled one held it up in nothing: every
-    # one, or all but a few where its own reader fell 8 pings behind on a loaded machine
-    # (IN_FLIGHT: 159 and 160 once, in a full-suite run)
-    assert got == sorted(set(got)) and got[-2:] == [last, last + 1]
-    assert len(got) >= 0.97 * (last + 2), f"the fast client got {len(got)} of {last + 2} poses"
+    # the fast client got every pose, in order: the stalled one held it up in nothing
+    assert got == list(range(last + 2)), [k for k in range(last + 2) if k not in got]
     assert s.stats()["drops"] == 0
 
 
