@@ -181,16 +181,36 @@ def test_read_before_open_is_an_error():
 
 
 # ---------------------------------------------------------------- file timing
-def test_video_realtime_pacing_and_end(tmp_path):
+def test_video_realtime_pacing_and_end(tmp_path, monkeypatch):
+    """Played at its recorded timing (40 fps), to its end. Each read is measured, not assumed
+    on time: a read that a loaded machine held up a couple of periods finds its frame past due
+    and skips to the one due (as a camera drops), so every read is checked caught up, and each
+    frame is checked at its own time in the file; while none is skipped, the gaps are exact."""
+    from mocapd.drivers.cameras import files
+
+    monkeypatch.setattr(files, "time", pacing := PacingSpy())
     cfg = CameraConfig(name="v", kind="video", path=str(_video(tmp_path / "v.avi")), realtime=True)
     with open_camera(cfg) as cam:
         t0 = time.monotonic()
-        frames = [cam.read(1.0) for _ in range(12)]
+        first = cam.read(1.0)
+        reads = []
+        while len(reads) < 12 and (read := timed_read(cam, pacing))[0] is not None:
+            reads.append(read)
         dt = time.monotonic() - t0
-        assert all(f is not None for f in frames)
-        assert 11 / FPS * 0.8 < dt < 11 / FPS * 2 + 0.3           # recorded timing (40 fps)
-        gaps = np.diff([f.timestamp_ns for f in frames]) / 1e6
-        assert np.allclose(gaps, 1000 / FPS, atol=0.01)
+        assert cam.at_end and len(reads) < 12                    # (None: the end, not a timeout)
+        frames = [first] + [r[0] for r in reads]
+        assert dt > 11 / FPS * 0.8                                # not sooner than recorded (40 fps)
+        for read in reads:
+            assert_caught_up(read, first.timestamp_ns, PERIOD)    # nor later
+        idx = [f.meta["index"] for f in frames]
+        assert idx[0] == 0 and len(idx) + cam.late_skipped == 12 and idx == sorted(set(idx)), idx
+        for f in frames:
+            assert f.meta["pts_ns"] == pytest.approx(f.meta["index"] * 1e9 / FPS, abs=1e4)
+            assert f.timestamp_ns - first.timestamp_ns == f.meta["pts_ns"]
+        if not cam.late_skipped:
+            assert idx == list(range(12))
+            gaps = np.diff([f.timestamp_ns for f in frames]) / 1e6
+            assert np.allclose(gaps, 1000 / FPS, atol=0.01)
         assert cam.read(0.1) is None and cam.at_end
 
 
