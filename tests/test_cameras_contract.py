@@ -467,11 +467,12 @@ def test_sources_open_together_share_a_timeline_without_sync(tmp_path, monkeypat
         assert abs(f.timestamp_ns - (fa[0].timestamp_ns + f.meta["index"] * period)) < 2_000_000
     for read in reads[1:]:
         assert_caught_up(read, fa[0].timestamp_ns, PERIOD)
-    c = open_camera(CameraConfig(name="c", kind="video", path=str(v), realtime=True)).open()
     t0 = time.monotonic_ns()
+    c = open_camera(CameraConfig(name="c", kind="video", path=str(v), realtime=True)).open()
     fc = c.read(1.0)
+    t1 = time.monotonic_ns()
     c.close()
-    assert abs(fc.timestamp_ns - t0) < 0.1e9          # all closed before: a new timeline starts now
+    assert t0 <= fc.timestamp_ns <= t1                # all closed before: a new timeline starts now
 
 
 @pytest.mark.parametrize("kind", ["images", "video", "mcap", "synthetic", "fake"])
