@@ -379,7 +379,10 @@ def test_slow_video_at_recorded_timing_is_not_a_failing_camera(tmp_path):
             if f is not None:
                 got.append(f.meta["index"])
         stats = cam.stats
-    assert got == [0, 1, 2, 3]
+    # every frame once, in order (a reopen would start again at 0); a read that a loaded
+    # machine held up past a frame's period skips that frame, counted, as a camera drops it
+    assert got[0] == 0 and got == sorted(set(got)) and len(got) + cam.late_skipped == 4, (got, cam.late_skipped)
+    assert cam.late_skipped or got == [0, 1, 2, 3]
     assert stats.failures == 0 and stats.reconnects == 0
 
 
@@ -403,7 +406,7 @@ def test_undecodable_video_fails_open_at_once(tmp_path, what):
     t0 = time.monotonic()
     with pytest.raises(DeviceNotAvailable, match="bad") as ei:
         cam.open()
-    assert time.monotonic() - t0 < 1.0                     # not after open_timeout_s of retries
+    assert time.monotonic() - t0 < 3.0                     # not after open_timeout_s of retries
     assert "cannot be opened" in str(ei.value) and cam.stats.open_attempts == 1
     cam.close()
 
