@@ -857,7 +857,9 @@ def test_websocket_client_that_sends_messages_keeps_getting_poses():
     """Clients may send (a web page's "subscribe" or keep-alive text, junk, a binary frame): the
     sink reads and drops them. It never read them, so after websockets' max_queue of them the
     library stopped reading the connection, the client's pongs with it, and that client got
-    IN_FLIGHT more poses and then none for the rest of its connection."""
+    IN_FLIGHT more poses and then none for the rest of its connection. (Each pose is published
+    once the client has the one before: one published while the last is on its way replaces it,
+    latest wins, which a loaded machine's held-up threads do by themselves.)"""
     from websockets.sync.client import connect
 
     s = ws_sink(queue=64)
@@ -874,8 +876,9 @@ def test_websocket_client_that_sends_messages_keeps_getting_poses():
             for i in range(60):
                 s.submit(make_pose(aa, seq=i))
                 time.sleep(0.01)
-            assert wait_for(lambda: got and got[-1] == 59, 5.0), got[-3:]
-            assert len(got) > 30, len(got)  # not a window's worth and then silence
+                # not a window's worth and then silence
+                assert wait_for(lambda i=i: got and got[-1] == i, 5.0), f"pose {i} never came: {got[-3:]}"
+            assert got == list(range(60))
             stop.set()
             th.join(2)
             assert s.stats()["clients"] == 1 and s.stats()["client_messages"] == 21
