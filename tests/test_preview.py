@@ -490,7 +490,9 @@ def test_a_page_that_stalls_gets_few_stale_values_then_the_newest():
     the feed was bounded only by the latest-value slots, so every pose the kernel buffers and
     the page's library could hold went out to it (all 300 below, ~2 KB each; live, a page
     reading 3 messages a second showed frames 27 s old after 30 s). A fast page beside it gets
-    every pose."""
+    every pose: each is published once the fast page has the one before (one published while
+    the last is on its way replaces it, latest wins, which a loaded machine's held-up threads
+    do by themselves); held up by the stalled page, the fast one would wait for it in vain."""
     import threading
 
     s = PreviewServer(port=0, jpeg_fps=30).start()
@@ -515,26 +517,30 @@ def test_a_page_that_stalls_gets_few_stale_values_then_the_newest():
             s.publish_pose(pose(seq=0))
             assert recv_type(slow, "pose")["seq"] == 0
             last = 300
-            for i in range(1, last + 1):  # ~3 s at 100 Hz; the slow page does not read
-                s.publish_pose(pose(seq=i))
-                time.sleep(0.01)
-            deadline = time.monotonic() + 5
-            while not (got and got[-1] == last) and time.monotonic() < deadline:
-                time.sleep(0.01)
-            assert got and got[-1] == last
+            for i in range(0, last + 1):  # ~3 s at 100 Hz; the slow page does not read
+                if i:
+                    s.publish_pose(pose(seq=i))
+                    time.sleep(0.01)
+                deadline = time.monotonic() + 5
+                while not (got and got[-1] == i) and time.monotonic() < deadline:
+                    time.sleep(0.001)
+                assert got and got[-1] == i, f"the fast page was held up at pose {i}"
             time.sleep(0.3)  # let every buffer that will fill, fill
             stale = []
             while (seq := recv_type(slow, "pose", timeout=2)["seq"]) != last:
                 stale.append(seq)
             s.publish_pose(pose(seq=last + 1))
             assert recv_type(slow, "pose", timeout=2)["seq"] == last + 1  # then fresh ones
+            deadline = time.monotonic() + 5
+            while got[-1] != last + 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
             stop.set()
             th.join(2)
     finally:
         stop.set()
         s.stop(timeout=2)
     assert len(stale) <= 25, f"{len(stale)} stale poses after the stall (first seq {stale[0]})"
-    assert len(got) >= 0.97 * (last + 1), f"the fast page got {len(got)} of {last + 1} poses"
+    assert got == list(range(last + 2)), [k for k in range(last + 2) if k not in got]
 
 
 def test_garbage_from_a_page_is_ignored_and_the_button_still_works(server):
