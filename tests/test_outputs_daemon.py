@@ -19,20 +19,6 @@ CHANNEL = {"name": "pelvis_pitch", "index": 0, "joint": "pelvis", "angle": "eule
            "max_speed": 4000.0}
 
 
-def quiet(frames: list, for_s: float = 0.1):
-    """A wait_until condition: ``frames`` did not grow for ``for_s`` seconds."""
-    seen = {"n": -1, "t": 0.0}
-
-    def check() -> bool:
-        now = time.monotonic()
-        if len(frames) != seen["n"]:
-            seen["n"], seen["t"] = len(frames), now
-            return False
-        return now - seen["t"] >= for_s
-
-    return check
-
-
 def test_pipeline_drives_a_maestro_on_loop_and_estop_stops_it():
     built = []
 
@@ -45,22 +31,30 @@ def test_pipeline_drives_a_maestro_on_loop_and_estop_stops_it():
                               "channels": [CHANNEL]}])
     pipe = Pipeline(cfg, comp)
     frames: list[float] = []
+    decoded = [0]  # bytes the reader has taken off the wire and decoded
     stop = threading.Event()
 
     def reader():  # the Maestro's end of the wire: decode every Set Target (skip Set Speed)
-        buf = b""
+        buf, total = b"", 0
         while not stop.is_set():
             ser = built[0].driver.link.serial if built else None
             try:
-                buf += ser.read(ser.in_waiting or 1)
+                got = ser.read(ser.in_waiting or 1)
             except Exception:  # not open yet / closed
                 time.sleep(0.005)
                 continue
+            buf, total = buf + got, total + len(got)
             while len(buf) >= 4:
                 cmd, _ch, lo, hi = buf[:4]
                 buf = buf[4:]
                 if cmd == 0x84:
                     frames.append(((hi << 7) | lo) / 4.0)
+            decoded[0] = total - len(buf)
+
+    def has_all() -> bool:
+        """The reader has decoded every byte the sink wrote (counted, not a quiet spell: a
+        reader held up on a loaded machine is not done)."""
+        return bool(built) and decoded[0] == built[0].driver.link.bytes_sent
 
     th = threading.Thread(target=reader, daemon=True)
     th.start()
@@ -77,10 +71,10 @@ def test_pipeline_drives_a_maestro_on_loop_and_estop_stops_it():
         n = len(frames)
         pipe.estop()
         assert wait_until(lambda: 0.0 in frames[n:], 5)  # pulses off
-        assert wait_until(quiet(frames), 5)  # the reader has what was written
-        k = len(frames)
-        time.sleep(0.2)
-        assert len(frames) == k  # latched: nothing more on the wire
+        assert wait_until(has_all, 5)  # the reader has what was written
+        k, sent = len(frames), built[0].driver.link.bytes_sent
+        time.sleep(0.2)  # 20 ticks at 100 Hz
+        assert built[0].driver.link.bytes_sent == sent and len(frames) == k  # latched: nothing more on the wire
         st = pipe.stats()["sinks"]["maestro"]
         assert st["estop"] and st["state"] == "estop" and st["errors"] == 0
         pipe.clear_estop()
@@ -89,7 +83,7 @@ def test_pipeline_drives_a_maestro_on_loop_and_estop_stops_it():
         real_close = built[0].driver.close
         built[0].driver.close = lambda: None  # keep loop:// readable until the reader has the last bytes
         pipe.stop(2)
-        assert wait_until(quiet(frames), 5)
+        assert wait_until(has_all, 5)
         assert frames[-1] == 0.0  # a clean stop ends with the pulses off
         real_close()
     finally:
