@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import signal
 import socket
@@ -100,6 +101,23 @@ class NotifyListener:
         self.sock.close()
 
 
+class TimedNotifier(Notifier):
+    """A Notifier that notes when the daemon sent each message (``timed``: monotonic s, read
+    as it sends). The listener's own times are when its thread got round to the datagram,
+    which a loaded machine delays: a ping sent before a mark could count as after it."""
+
+    def __init__(self, env: dict):
+        super().__init__(env=env)
+        self.timed: list[tuple[float, str]] = []
+
+    def send(self, *lines: str) -> bool:
+        t = time.monotonic()
+        ok = super().send(*lines)
+        if ok:
+            self.timed.append((t, "\n".join(lines)))
+        return ok
+
+
 def in_thread(fn):
     """Run a test's script beside the daemon. A script that fails (an assertion) sends the
     SIGTERM it would have sent at its end, so the daemon in the test's thread stops and the
@@ -177,19 +195,23 @@ def test_the_watchdog_stops_pinging_while_a_stage_hangs(tmp_path, caplog):
     sock = str(tmp_path / "n.sock")
     lis = NotifyListener(sock)
     fitter = HangingFitter()
+    notifier = TimedNotifier(env={"NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "400000"})  # a ping every 0.2 s
     svc = Service(write_cfg(tmp_path / "m.toml"), make_components(FakeRig(fps=100), [FakeSink(queue_len=10000)], fitter),
-                  Notifier(env={"NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "400000"}))  # a ping every 0.2 s
+                  notifier)
     marks = {}
 
     def script():
         try:
             assert svc.started.wait(5)
             assert wait_until(lambda: sum("WATCHDOG=1" in m for _, m in lis.msgs) >= 3, 5)
+            # (a loaded machine may hold the stages up past the 0.4 s limit by itself: said then too)
+            marks["logs_at_hang"], marks["stalled_at_hang"] = len(caplog.records), svc._stall_logged
             marks["hang"] = time.monotonic()
             fitter.hang.set()
             time.sleep(1.6)
             marks["status"] = svc._status_line()
             marks["release"] = time.monotonic()
+            marks["logs_at_release"] = len(caplog.records)
             fitter.hang.clear()
             fitter.release.set()
             n = sum("WATCHDOG=1" in m for _, m in lis.msgs)
@@ -202,11 +224,14 @@ def test_the_watchdog_stops_pinging_while_a_stage_hangs(tmp_path, caplog):
         _run_with(svc, script, caplog)
     finally:
         lis.close()
-    pings = [ts for ts, m in lis.msgs if "WATCHDOG=1" in m]
+    pings = [ts for ts, m in notifier.timed if "WATCHDOG=1" in m]
     assert not [t for t in pings if marks["hang"] + 0.7 < t < marks["release"]], "pinged while the fitter hung"
     assert [t for t in pings if t > marks["release"]]
     assert "processing stalled" in marks["status"]
-    assert sum("no frame set came through" in r.getMessage() for r in caplog.records) == 1
+    # said once for the hang (not at every check), or already, for a stall it came into
+    said = sum("no frame set came through" in r.getMessage()
+               for r in caplog.records[marks["logs_at_hang"]:marks["logs_at_release"]])
+    assert said == (0 if marks["stalled_at_hang"] else 1), said
 
 
 def test_a_status_text_is_one_line_of_the_datagram(tmp_path):
@@ -233,7 +258,7 @@ def test_daemon_notify_messages_ready_watchdog_status_stopping(tmp_path):
     lis = NotifyListener(sock)
     rig = FakeRig(fps=100)
     rig.unplugged.add("cam0")  # no frames at first: READY must wait
-    notifier = Notifier(env={"NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "100000"})
+    notifier = TimedNotifier(env={"NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "100000"})
     svc = Service(write_cfg(tmp_path / "m.toml"), make_components(rig), notifier)
     marks = {}
 
@@ -257,12 +282,13 @@ def test_daemon_notify_messages_ready_watchdog_status_stopping(tmp_path):
         assert svc.run() == 0
     finally:
         t.join(5)
-        time.sleep(0.1)
+        wait_until(lambda: len(lis.msgs) >= len(notifier.timed), 5)
         lis.close()
-    first_ready = next(ts for ts, m in lis.msgs if "READY=1" in m)
+    assert [m for _, m in lis.msgs] == [m for _, m in notifier.timed]  # what was sent arrived, in order
+    first_ready = next(ts for ts, m in notifier.timed if "READY=1" in m)
     assert first_ready > marks["plug"]  # READY only after the first good frame
-    assert not any("WATCHDOG=1" in m for ts, m in lis.msgs if ts < marks["plug"])
-    wd = [ts for ts, m in lis.msgs if "WATCHDOG=1" in m]
+    assert not any("WATCHDOG=1" in m for ts, m in notifier.timed if ts < marks["plug"])
+    wd = [ts for ts, m in notifier.timed if "WATCHDOG=1" in m]
     assert sum(marks["plug"] < ts < marks["unplug"] for ts in wd) >= 3
     # no pings while no frame arrives (allow one interval for the last frames)
     assert not any(marks["unplug"] + 0.25 < ts < marks["replug"] for ts in wd)
@@ -934,7 +960,8 @@ def test_a_refused_reload_names_the_key_in_status_until_a_reload_takes(tmp_path,
     lis = NotifyListener(sock)
     cfg = write_cfg(tmp_path / "m.toml")
     rig = FakeRig(fps=100)
-    svc = Service(cfg, make_components(rig, [FakeSink(queue_len=10000)]), Notifier(env={"NOTIFY_SOCKET": sock}))
+    notifier = TimedNotifier(env={"NOTIFY_SOCKET": sock})
+    svc = Service(cfg, make_components(rig, [FakeSink(queue_len=10000)]), notifier)
     marks = {}
 
     def script():
@@ -952,7 +979,7 @@ def test_a_refused_reload_names_the_key_in_status_until_a_reload_takes(tmp_path,
             marks["good"] = time.monotonic()
             kill(signal.SIGHUP)
             assert wait_until(lambda: svc.reloads == 1, 5)
-            assert wait_until(lambda: any(ts > marks["good"] and m.startswith("STATUS=") for ts, m in lis.msgs), 3)
+            assert wait_until(lambda: any(ts > marks["good"] and m.startswith("STATUS=") for ts, m in notifier.timed), 3)
             time.sleep(0.3)
         finally:
             kill(signal.SIGTERM)
@@ -961,27 +988,28 @@ def test_a_refused_reload_names_the_key_in_status_until_a_reload_takes(tmp_path,
         _run_with(svc, script, caplog)
     finally:
         lis.close()
-    bad = [m for ts, m in lis.msgs if marks["bad"] < ts < marks["good"] and m.startswith("STATUS=")]
+    bad = [m for ts, m in notifier.timed if marks["bad"] < ts < marks["good"] and m.startswith("STATUS=")]
     where = f"{cfg}:23: fitting.itres: unknown key (did you mean iters?)"
     assert bad[0] == f"STATUS=reload refused, running the previous config: {where} (and 1 more problem)"
     assert len(bad) > 2 and all(where in m for m in bad)
     assert where in marks["status"]
-    after = [m for ts, m in lis.msgs if ts > marks["good"] and m.startswith("STATUS=")]
+    after = [m for ts, m in notifier.timed if ts > marks["good"] and m.startswith("STATUS=")]
     assert after and "refused" not in after[-1]
 
 
-def test_status_says_a_clear_at_once_and_a_refused_reload_stays_up_and_pings_survive_reloads(tmp_path, caplog):
+def test_status_says_a_clear_at_once_and_a_refused_reload_stays_up(tmp_path, caplog):
     """STATUS= follows a cleared e-stop at once (the clear marked it shown itself, so systemd
     kept "E-STOP LATCHED" until the next periodic line); a refused reload's "reload refused"
-    line is not overwritten in the same millisecond; a watchdog ping that falls due while a
-    reloaded pipeline has no frame yet is sent as soon as frames flow, not an interval later."""
+    line is not overwritten in the same millisecond. (No watchdog here: with one, a loaded
+    machine that held the stages up for its limit, 0.4 s, made a "processing stalled" line of
+    its own, the second after the refused reload's.)"""
     sock = str(tmp_path / "n.sock")
     lis = NotifyListener(sock)
     cfg = write_cfg(tmp_path / "m.toml")
     cfg.write_text(cfg.read_text().replace("status_interval_s = 0.1", "status_interval_s = 3.0"))
     rig = FakeRig(fps=100)
-    svc = Service(cfg, make_components(rig, [FakeSink(queue_len=10000)]),
-                  Notifier(env={"NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "400000"}))  # a ping every 0.2 s
+    notifier = TimedNotifier(env={"NOTIFY_SOCKET": sock})
+    svc = Service(cfg, make_components(rig, [FakeSink(queue_len=10000)]), notifier)
     marks = {}
 
     def script():
@@ -993,12 +1021,7 @@ def test_status_says_a_clear_at_once_and_a_refused_reload_stays_up_and_pings_sur
             marks["clear"] = time.monotonic()
             svc.clear_estop()
             assert wait_until(lambda: any(ts > marks["clear"] and m.startswith("STATUS=") and "E-STOP" not in m
-                                          for ts, m in lis.msgs), 1.0)  # fmt: skip
-            for _ in range(3):
-                kill(signal.SIGHUP)  # good reloads: the new pipeline takes a moment for its first frame
-                n = svc.reloads
-                assert wait_until(lambda n=n: svc.reloads == n + 1, 5)
-                time.sleep(0.3)
+                                          for ts, m in notifier.timed), 1.0)  # fmt: skip
             marks["bad"] = time.monotonic()
             cfg.write_text(cfg.read_text() + "\n[fitting]\nitres = 3\n")
             kill(signal.SIGHUP)
@@ -1011,10 +1034,73 @@ def test_status_says_a_clear_at_once_and_a_refused_reload_stays_up_and_pings_sur
         _run_with(svc, script, caplog)
     finally:
         lis.close()
-    after_bad = [m for ts, m in lis.msgs if ts > marks["bad"] and m.startswith("STATUS=")]
-    assert after_bad and after_bad[0].startswith("STATUS=reload refused") and len(after_bad) == 1
-    pings = [ts for ts, m in lis.msgs if "WATCHDOG=1" in m and ts > marks["clear"] and ts < marks["bad"]]
-    assert len(pings) >= 4 and max(np.diff(pings)) < 0.4  # never a gap at systemd's limit
+    after_bad = [m for ts, m in notifier.timed if ts > marks["bad"] and m.startswith("STATUS=")]
+    assert after_bad and after_bad[0].startswith("STATUS=reload refused") and len(after_bad) == 1, after_bad
+
+
+class _MonotonicLog(logging.Handler):
+    """The messages of a logger with the monotonic time each was said at."""
+
+    def __init__(self):
+        super().__init__(logging.DEBUG)
+        self.said: list[tuple[float, str]] = []
+
+    def emit(self, record):
+        self.said.append((time.monotonic(), record.getMessage()))
+
+
+def test_watchdog_pings_survive_reloads(tmp_path):
+    """A watchdog ping that falls due while a reloaded pipeline has no frame yet is sent as soon
+    as frames flow, not an interval later. Each reloaded pipeline's camera takes 0.6 s to its
+    first frame, more than an interval (0.5 s): the ping as the reload starts, then one as soon
+    as frames flow (~0.6 s later); a due ping put off an interval came 1.0 s later, at systemd's
+    limit. (Sent times, as the daemon sends; a gap over which it said the stages stalled, a
+    loaded machine holding them up for the limit, is one where the pings stop on purpose.)"""
+
+    class SlowReopenRig(FakeRig):
+        def open_camera(self, cfg, model=None):
+            cam = super().open_camera(cfg, model)
+            if self.opens[cfg.name]:  # (opened before: a reloaded pipeline's camera)
+                first_open = cam.open
+                cam.open = lambda: time.sleep(0.6) or first_open()
+            return cam
+
+    sock = str(tmp_path / "n.sock")
+    lis = NotifyListener(sock)
+    cfg = write_cfg(tmp_path / "m.toml")
+    cfg.write_text(cfg.read_text().replace("status_interval_s = 0.1", "status_interval_s = 3.0"))
+    rig = SlowReopenRig(fps=100)
+    notifier = TimedNotifier(env={"NOTIFY_SOCKET": sock, "WATCHDOG_USEC": "1000000"})  # a ping every 0.5 s
+    svc = Service(cfg, make_components(rig, [FakeSink(queue_len=10000)]), notifier)
+    said = _MonotonicLog()
+    marks = {}
+
+    def script():
+        try:
+            assert svc.started.wait(5)
+            assert wait_until(lambda: lis.has("READY=1"), 5)
+            marks["start"] = time.monotonic()
+            for k in (1, 2):
+                kill(signal.SIGHUP)
+                assert wait_until(lambda k=k: svc.reloads == k and svc.pipeline.first_frame, 5)
+                n = sum("WATCHDOG=1" in m for _, m in notifier.timed)
+                assert wait_until(lambda n=n: sum("WATCHDOG=1" in m for _, m in notifier.timed) >= n + 2, 5)
+            marks["end"] = time.monotonic()
+        finally:  # a failed step must still stop the daemon (else the test hangs)
+            kill(signal.SIGTERM)
+
+    logger = logging.getLogger("mocapd.service")
+    logger.addHandler(said)
+    try:
+        _run_with(svc, script)
+    finally:
+        logger.removeHandler(said)
+        lis.close()
+    assert svc.reloads == 2 and rig.opens["cam0"] == 3
+    pings = [ts for ts, m in notifier.timed if "WATCHDOG=1" in m and marks["start"] < ts < marks["end"]]
+    stalls = [t for t, m in said.said if m.startswith("no frame set came through")]
+    gaps = [b - a for a, b in zip(pings, pings[1:], strict=False) if not any(a <= t <= b for t in stalls)]
+    assert len(pings) >= 6 and max(gaps, default=0.0) < 0.9, np.diff(pings)  # never at the limit
 
 
 def test_a_shell_daemon_beside_the_running_service_refuses_to_drive_hardware(tmp_path, monkeypatch):
