@@ -1140,8 +1140,14 @@ def test_a_camera_whose_clock_jumped_is_followed_again(case):
 
     from mocapd.daemon.pipeline import REANCHOR_NS
 
-    stamp = (_bad_stamps("cam0", 30, 3, AHEAD_NS) if case == "ahead_burst"
-             else _bad_stamps("cam0", 30, None, -10 * 10**9))
+    bad = (_bad_stamps("cam0", 30, 3, AHEAD_NS) if case == "ahead_burst"
+           else _bad_stamps("cam0", 30, None, -10 * 10**9))
+    seen = []  # (seq, stamp) of every frame the camera gave
+
+    def stamp(c, seq, ts):
+        seen.append((seq, bad(c, seq, ts)))
+        return seen[-1][1]
+
     rig = StampRig(stamp, fps=100)
     sink = FakeSink(queue_len=10000)
     pipe = Pipeline(config(1, filter={"enabled": True, "target": "keypoints"}), make_components(rig, [sink]))
@@ -1162,7 +1168,13 @@ def test_a_camera_whose_clock_jumped_is_followed_again(case):
     assert after[0].tracking == "reacquired" and len(after) > 20
     assert len({tuple(p.trans_m) for p in after}) > 10  # the filter follows the person again
     # the frames dropped before: behind by the jump, over at least the bound of its own time
-    assert st["out_of_order"] * 10_000_000 >= REANCHOR_NS * 0.9
+    # (their stamps, not their count: a loaded machine's late reads skip seq numbers, as a
+    # camera read late does, so fewer than 50 frames at 100 fps can span 0.5 s)
+    if case == "ahead_burst":  # the first frame after the 3 stamped ahead
+        first = 1 + max(i for i, (_, t) in enumerate(seen) if t >= rig.t0_ns + AHEAD_NS)
+    else:  # the first frame of the clock that went back
+        first = min(i for i, (seq, _) in enumerate(seen) if seq >= 30)
+    assert after[0].timestamp_ns - seen[first][1] >= REANCHOR_NS
 
 
 def test_a_camera_reopened_on_a_restarted_clock_is_followed_at_once():
