@@ -392,21 +392,29 @@ def test_a_late_view_is_brought_to_the_sets_time_before_triangulation(grouper, a
 
 
 def test_stalled_sink_does_not_slow_capture_and_counts_drops():
-    def run(stalled: bool):
+    # the two pipelines run side by side, so that a loaded machine slows both alike (one after
+    # the other, a burst of load in one of them alone is a difference of rate)
+    def start(stalled: bool):
         rig = FakeRig(fps=100)
         stall = threading.Event()
         sinks = [FakeSink("ok", queue_len=4), FakeSink("stuck", queue_len=4, stall=stall if stalled else None)]
         pipe = Pipeline(config(1), make_components(rig, sinks))
         pipe.start()
-        time.sleep(0.8)
-        stats = pipe.stats()
-        e2e = pipe.metrics.summary()["e2e"]
-        frames = stats["cameras"]["cam0"]["frames"]
-        pipe.stop(3)
-        return frames, e2e, sinks
+        return pipe, sinks
 
-    f0, e0, _ = run(False)
-    f1, e1, sinks = run(True)
+    def frames(pipe):
+        return pipe.stats()["cameras"]["cam0"]["frames"]
+
+    runs = [start(False), start(True)]
+    try:
+        before = [frames(pipe) for pipe, _ in runs]  # (over the same 0.8 s, both started)
+        time.sleep(0.8)
+        f0, f1 = (frames(pipe) - n for (pipe, _), n in zip(runs, before, strict=True))
+        e0, e1 = (pipe.metrics.summary()["e2e"] for pipe, _ in runs)
+        sinks = runs[1][1]
+    finally:
+        for pipe, _ in runs:
+            pipe.stop(3)
     assert f1 >= 0.8 * f0  # capture keeps its rate
     assert e1["p50"] < max(3 * e0["p50"], 5.0)  # latency up to the hand-over unchanged
     assert sinks[1].drops > 10 and len(sinks[1].received) <= 1
