@@ -208,13 +208,16 @@ def fake_triangulate(cams, uv, conf, min_views=2, **kw):
 class FakeFitter:
     def __init__(self, cfg=None, delay_s: float = 0.0):
         self.delay_s = delay_s
+        self.release = threading.Event()  # set: a fit in its delay ends now (a test's clean-up)
+        self.entered = threading.Event()  # set at the start of the first fit
         self.body = None
         self.resets = 0
         self.fits = []
 
     def fit(self, kp: Keypoints3D, cameras=None) -> BodyPose:
+        self.entered.set()
         if self.delay_s:
-            time.sleep(self.delay_s)
+            self.release.wait(self.delay_s)
         self.fits.append((kp.frame, kp.cameras))
         good = kp.conf > 0
         trans = kp.xyz_m[good].mean(axis=0)

@@ -783,19 +783,23 @@ def test_sigterm_finishes_within_the_shutdown_limit_even_with_a_stuck_stage(tmp_
     from daemon_fakes import FakeFitter
 
     sink = FakeSink()
-    svc = Service(write_cfg(tmp_path / "m.toml"), make_components(FakeRig(fps=100), [sink], FakeFitter(delay_s=8.0)),
-                  Notifier(env={}))
+    fitter = FakeFitter(delay_s=8.0)
+    svc = Service(write_cfg(tmp_path / "m.toml"), make_components(FakeRig(fps=100), [sink], fitter), Notifier(env={}))
     t_term = {}
 
     def script():
         assert svc.started.wait(5)
-        time.sleep(0.5)  # the fitter is now stuck in an 8 s call
+        assert fitter.entered.wait(10)  # the fitter is now stuck in an 8 s call
+        time.sleep(0.1)  # (and the sets behind it queue up)
         t_term["t"] = time.monotonic()
         kill(signal.SIGTERM)
 
     t = in_thread(script)
-    rc = svc.run()
-    took = time.monotonic() - t_term["t"]
+    try:
+        rc = svc.run()
+        took = time.monotonic() - t_term["t"]
+    finally:
+        fitter.release.set()  # (the stuck fit's thread ends now, not 8 s into the next tests)
     t.join(5)
     assert took < 2.0 + 1.0  # daemon.shutdown_timeout_s = 2 in this config
     assert rc == 1  # reported: not everything stopped cleanly
