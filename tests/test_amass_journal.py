@@ -18,6 +18,7 @@ from mocapd.drivers.outputs import amass
 from mocapd.drivers.outputs.amass import AmassWriter, journal_of, read_journal, recover
 
 sys.path.insert(0, str(Path(__file__).parent))
+from camera_fakes import wait_until  # noqa: E402
 from outputs_common import make_pose, random_pose_aa, sigkill_when_ready  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -267,11 +268,11 @@ def test_a_full_disk_keeps_the_take_and_the_journal_whole(tmp_path, monkeypatch)
     (s,) = build_sinks([OutputConfig(kind="amass", path="full.npz")], config_dir=tmp_path)
     s.start()
     feed(s, _poses(40))
-    time.sleep(0.3)
+    assert wait_until(lambda: len(read_journal(tmp_path / "full.npz.partial")[1]) == 40, 10)  # (on disk)
     state["fail"] = True
     feed(s, _poses(40, t0=10**9))
-    time.sleep(0.3)
-    assert s.stats()["errors"] > 0 and s.connected  # reported, the same take goes on
+    assert wait_until(lambda: s.stats()["errors"] > 0, 10)
+    assert s.connected  # reported, the same take goes on
     state["fail"] = False
     feed(s, _poses(40, t0=2 * 10**9))
     s.stop(2.0)
@@ -307,8 +308,10 @@ def test_idle_flush(tmp_path, monkeypatch):
     (s,) = build_sinks([OutputConfig(kind="amass", path="idle.npz")], config_dir=tmp_path)
     s.start()
     feed(s, _poses(45))
-    time.sleep(0.6)
-    assert len(read_journal(tmp_path / "idle.npz.partial")[1]) == 45
+    # once the sink has them all (however long a loaded machine takes), no pose comes: they
+    # reach the disk within a few FLUSH_S (without the idle flush: only at the stop)
+    assert wait_until(lambda: s.stats()["frames"] == 45 and s.stats()["queue"] == 0, 10)
+    assert wait_until(lambda: len(read_journal(tmp_path / "idle.npz.partial")[1]) == 45, 1.0)
     s.stop(2.0)
 
 
