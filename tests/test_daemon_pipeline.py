@@ -392,21 +392,29 @@ def test_a_late_view_is_brought_to_the_sets_time_before_triangulation(grouper, a
 
 
 def test_stalled_sink_does_not_slow_capture_and_counts_drops():
-    def run(stalled: bool):
+    # the two pipelines run side by side, so that a loaded machine slows both alike (one after
+    # the other, a burst of load in one of them alone is a difference of rate)
+    def start(stalled: bool):
         rig = FakeRig(fps=100)
         stall = threading.Event()
         sinks = [FakeSink("ok", queue_len=4), FakeSink("stuck", queue_len=4, stall=stall if stalled else None)]
         pipe = Pipeline(config(1), make_components(rig, sinks))
         pipe.start()
-        time.sleep(0.8)
-        stats = pipe.stats()
-        e2e = pipe.metrics.summary()["e2e"]
-        frames = stats["cameras"]["cam0"]["frames"]
-        pipe.stop(3)
-        return frames, e2e, sinks
+        return pipe, sinks
 
-    f0, e0, _ = run(False)
-    f1, e1, sinks = run(True)
+    def frames(pipe):
+        return pipe.stats()["cameras"]["cam0"]["frames"]
+
+    runs = [start(False), start(True)]
+    try:
+        before = [frames(pipe) for pipe, _ in runs]  # (over the same 0.8 s, both started)
+        time.sleep(0.8)
+        f0, f1 = (frames(pipe) - n for (pipe, _), n in zip(runs, before, strict=True))
+        e0, e1 = (pipe.metrics.summary()["e2e"] for pipe, _ in runs)
+        sinks = runs[1][1]
+    finally:
+        for pipe, _ in runs:
+            pipe.stop(3)
     assert f1 >= 0.8 * f0  # capture keeps its rate
     assert e1["p50"] < max(3 * e0["p50"], 5.0)  # latency up to the hand-over unchanged
     assert sinks[1].drops > 10 and len(sinks[1].received) <= 1
@@ -1254,8 +1262,14 @@ def test_a_camera_whose_clock_jumped_is_followed_again(case):
 
     from mocapd.daemon.pipeline import REANCHOR_NS
 
-    stamp = (_bad_stamps("cam0", 30, 3, AHEAD_NS) if case == "ahead_burst"
-             else _bad_stamps("cam0", 30, None, -10 * 10**9))
+    bad = (_bad_stamps("cam0", 30, 3, AHEAD_NS) if case == "ahead_burst"
+           else _bad_stamps("cam0", 30, None, -10 * 10**9))
+    seen = []  # (seq, stamp) of every frame the camera gave
+
+    def stamp(c, seq, ts):
+        seen.append((seq, bad(c, seq, ts)))
+        return seen[-1][1]
+
     rig = StampRig(stamp, fps=100)
     sink = FakeSink(queue_len=10000)
     pipe = Pipeline(config(1, filter={"enabled": True, "target": "keypoints"}), make_components(rig, [sink]))
@@ -1276,7 +1290,13 @@ def test_a_camera_whose_clock_jumped_is_followed_again(case):
     assert after[0].tracking == "reacquired" and len(after) > 20
     assert len({tuple(p.trans_m) for p in after}) > 10  # the filter follows the person again
     # the frames dropped before: behind by the jump, over at least the bound of its own time
-    assert st["out_of_order"] * 10_000_000 >= REANCHOR_NS * 0.9
+    # (their stamps, not their count: a loaded machine's late reads skip seq numbers, as a
+    # camera read late does, so fewer than 50 frames at 100 fps can span 0.5 s)
+    if case == "ahead_burst":  # the first frame after the 3 stamped ahead
+        first = 1 + max(i for i, (_, t) in enumerate(seen) if t >= rig.t0_ns + AHEAD_NS)
+    else:  # the first frame of the clock that went back
+        first = min(i for i, (seq, _) in enumerate(seen) if seq >= 30)
+    assert after[0].timestamp_ns - seen[first][1] >= REANCHOR_NS
 
 
 def test_a_camera_reopened_on_a_restarted_clock_is_followed_at_once():
