@@ -684,7 +684,7 @@ class Service:
             stalled = p.processing_stalled(2 * wd if wd else STALL_S)
             if stalled is not None and not self._stall_logged:
                 self._stall_logged = True
-                log.error("no frame set came through perception, fusion and fitting for %.0f s while the cameras "
+                log.error("no frame set came through perception, fusion and fitting for %.1f s while the cameras "
                           "deliver frames: a stage hangs%s", stalled,
                           "; the watchdog pings stop (systemd restarts the daemon)" if wd else "")
                 next_status = now
