@@ -44,6 +44,7 @@ class FakeServoBus(threading.Thread):
         self.silent: set[int] = set()
         self.sync_reads = 0  # of the health register (Present Position reads: position_reads)
         self.position_reads = 0
+        self.health_reads: list[tuple[int, int]] = []  # (address, length) of each health read answered
         self._halt = threading.Event()
         self.start()
 
@@ -86,11 +87,21 @@ class FakeServoBus(threading.Thread):
             for i in p[4:]:
                 if i in self.hw_error and i not in self.silent:
                     alert = dynamixel.ALERT if self.hw_error[i] else 0
-                    val = self.hw_error[i] if addr == dynamixel.HARDWARE_ERROR_ADDRESS else 0
-                    os.write(self.master, dynamixel.status(i, alert, bytes([val]) + bytes(n - 1)))
+                    self.health_reads.append((addr, n))
+                    os.write(self.master, dynamixel.status(i, alert, self.registers(i, addr, n)))
+
+    def registers(self, i, addr, n):
+        """Servo ``i``'s control table bytes ``addr``..``addr + n - 1``: Torque Enable (64) and
+        Hardware Error Status (70) as the servo has them, the others 0."""
+        regs = {64: self.torque[i], dynamixel.HARDWARE_ERROR_ADDRESS: self.hw_error[i]}
+        return bytes(regs.get(a, 0) for a in range(addr, addr + n))
 
     def overheat(self, i):
         self.hw_error[i], self.torque[i] = 1 << 2, 0
+
+    def reboot(self, i):
+        """Servo ``i`` power-cycled: no hardware error, its torque off."""
+        self.hw_error[i], self.torque[i] = 0, 0
 
     def close(self):
         self._halt.set()
@@ -248,6 +259,42 @@ def test_a_servo_still_in_error_at_an_estop_clear_stays_reported(bus):
         assert st["connected"] and st["reconnects"] == 0
         assert st["device_fault"].startswith("Dynamixel id 3: hardware error (overheating)")
         assert bus.torque == {1: 1, 2: 1, 3: 0}  # (the fake refuses torque on, as the servo does)
+    finally:
+        s._shutdown(0.1)
+
+
+def test_a_servo_rebooted_between_an_enable_and_the_next_health_read_is_not_taken_as_enabled(bus):
+    """An e-stop clear sends Torque Enable to every servo; one still in hardware error refuses it.
+    Rebooted by a person before the next health read, it reports no error then: that alone read
+    as "its torque was switched on with the others" while it was off. While a servo is faulted
+    the health read spans Torque Enable (64) to Hardware Error Status (70), and its torque
+    settles it: off, it stays reported until the next e-stop clear."""
+    s = sink_on(bus, status_timeout_ms=200.0)
+    try:
+        t = run(s, 0.0, 0.6)
+        bus.overheat(3)
+        t = run(s, t, 0.6)  # t = 1.2: read at 1.0 found it
+        assert s.stats()["device_fault"].startswith("Dynamixel id 3: hardware error")
+        s.estop("test")
+        t = run(s, t, 0.2)  # t = 1.4, the next read at 1.5
+        assert wait_for(lambda: set(bus.torque.values()) == {0})
+        s.latch.clear()
+        reads = bus.sync_reads
+        t = run(s, t, 0.02)  # the enable (servo 3 refuses it), no health read yet
+        assert wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 0}) and bus.sync_reads == reads
+        bus.reboot(3)
+        t = run(s, t, 1.1)
+        st = s.stats()
+        assert bus.torque[3] == 0 and st["reconnects"] == 0
+        assert "id 3: no hardware error now (rebooted)" in st["device_fault"], st["device_fault"]
+        assert bus.health_reads[-1] == (64, 7)  # a servo faulted: the read spans Torque Enable too
+        s.estop("test")
+        t = run(s, t, 0.3)
+        s.latch.clear()
+        t = run(s, t, 1.1)
+        assert wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 1})
+        assert s.stats()["device_fault"] == ""
+        assert bus.health_reads[-1] == (70, 1)  # none faulted: the one byte again
     finally:
         s._shutdown(0.1)
 
@@ -412,7 +459,8 @@ class WireSpeedServoBus(FakeServoBus):
         if addr == 132:
             return dynamixel.status(i, 0, self.present[i].to_bytes(4, "little", signed=True)), 0.0
         alert = dynamixel.ALERT if self.hw_error[i] else 0
-        return dynamixel.status(i, alert, bytes([self.hw_error[i]]) + bytes(n - 1)), 0.0
+        self.health_reads.append((addr, n))
+        return dynamixel.status(i, alert, self.registers(i, addr, n)), 0.0
 
 
 def on_the_chains_clock(monkeypatch, bus, driver):

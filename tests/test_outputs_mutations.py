@@ -252,10 +252,15 @@ class ScriptedServoBus:
 
         class Bus(WireSpeedServoBus):
             def reply(self, k, i, addr, n):
-                if addr != dynamixel.HARDWARE_ERROR_ADDRESS:
+                hw = dynamixel.HARDWARE_ERROR_ADDRESS - addr  # its offset in the bytes read
+                if not 0 <= hw < n:
                     return super().reply(k, i, addr, n)
                 a = plan(k, i)
-                return None if a is None else (dynamixel.status(i, a[0], bytes([a[1]])), (*a, 0.0)[2])
+                if a is None:
+                    return None
+                data = bytearray(self.registers(i, addr, n))  # (a read that spans Torque Enable too)
+                data[hw] = a[1]
+                return dynamixel.status(i, a[0], bytes(data)), (*a, 0.0)[2]
 
         return Bus(ids, 1_000_000)
 

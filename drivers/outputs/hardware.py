@@ -1088,13 +1088,22 @@ class DynamixelDriver(Driver):
             return
         self._next_status = now + period
         ids = self.index.tolist()
+        # while a servo is faulted, the read spans Torque Enable to Hardware Error Status (X
+        # series 64..70, 7 bytes): a servo rebooted between an enable and this read reports no
+        # error, and only its torque says whether that enable switched it on
+        # (_hardware_error_gone). Healthy, the one byte: at 57600 baud the span's 6 more bytes a
+        # servo cost 6.3 ms of the half-duplex bus a read for 6 servos.
+        first, length = self.cfg.hardware_error_address, 1
+        span = self.cfg.hardware_error_address - self.cfg.torque_address + 1
+        if self._hw_faults and 1 < span <= 16:
+            first, length = self.cfg.torque_address, span
         # (whatever came late after the last read is stale: dropped, not this read's answer)
-        got = self._sync_read(self.cfg.hardware_error_address, 1)
+        got = self._sync_read(first, length)
         silent: dict[int, str] = {}  # the servos with status_misses reads in a row without a reading
         back = []  # servos reported silent that answer again
         for i in ids:
             err, data = got.get(i, (0, b""))
-            if i not in got or err & 0x7F or not data:
+            if i not in got or err & 0x7F or len(data) != length:
                 # silent, or a reply that is no reading (an error in its status packet, a CRC
                 # error of a noisy bus among them: one reconnected the whole chain at once): a miss
                 self._misses[i] += 1
@@ -1116,11 +1125,11 @@ class DynamixelDriver(Driver):
                 else:
                     back.append(i)
             self._misses[i] = 0
-            hw = data[0]
+            hw = data[-1]
             if hw or err & dynamixel.ALERT:
                 self._hardware_error(i, hw)
             elif i in self._hw_faults:
-                self._hardware_error_gone(i)
+                self._hardware_error_gone(i, bool(data[0]) if length > 1 else None)
         self._silent_servos(silent, back)
 
     def _silent_servos(self, silent: dict[int, str], back: list[int]) -> None:
@@ -1162,18 +1171,21 @@ class DynamixelDriver(Driver):
         self.device_fault_reports += 1
         log.warning("output %s: %s; the other servos go on", self.cfg.sink_name, self.device_faults[i])
 
-    def _hardware_error_gone(self, i: int) -> None:
+    def _hardware_error_gone(self, i: int, torque: bool | None = None) -> None:
         """Servo ``i``, in hardware error before, reports none now. An enable since (an e-stop
         clear, a reconnect) switched its torque on: it is back. Else it was rebooted (its torque
         is off after a reboot), and stays off until an enable: mocapd does not switch a servo
-        on by itself while a person may be at it."""
-        if i in self._recheck:
+        on by itself while a person may be at it. ``torque`` is its Torque Enable as read with
+        the error (None: not read): off after an enable, the servo refused that enable (still
+        in error) and was rebooted since: rebooted, not back."""
+        if i in self._recheck and torque is not False:
             self._recheck.discard(i)
             del self._hw_faults[i]
             self.device_faults.pop(i, None)
             log.info("output %s: Dynamixel id %d: no hardware error now; its torque was switched on with the "
                      "others", self.cfg.sink_name, i)
         elif self._hw_faults[i][0] == "error":
+            self._recheck.discard(i)
             self._hw_faults[i] = ("rebooted", 0)
             self.device_faults[i] = (f"Dynamixel id {i}: no hardware error now (rebooted): its torque stays off "
                                      "until an e-stop clear enables it (mocapd estop; mocapd estop --clear)")
