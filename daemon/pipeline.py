@@ -2520,6 +2520,12 @@ class Pipeline:
     def fps(self, stage: str = "publish") -> float:
         return self.metrics.rates[stage].rate()
 
+    def sink_states(self) -> list[dict]:
+        """Each output's name, kind, ``connected`` and ``device_fault`` (for the preview page)."""
+        from mocapd.daemon.sinks import sink_states
+
+        return sink_states(getattr(self._fanout, "sinks", ()))
+
     def status_line(self) -> str:
         """Short STATUS= text: fps and tracking state, the outputs not connected or with a device
         fault, and a recording whose writes fail."""

@@ -14,13 +14,17 @@ holds another back; a ping follows every message and at most ``IN_FLIGHT`` of th
 unanswered, so what waits in the network buffers for a slow page stays a few messages.
 
 Messages (JSON text frames), server → page:
-- ``{"type": "hello", "parents": [...24], "bones": [[a, b], ...], "estop": bool}``
+- ``{"type": "hello", "parents": [...24], "bones": [[a, b], ...], "estop": bool, "sinks": [...]}``
 - ``{"type": "frame", "camera", "t_ns", "w", "h", "jpeg_b64", "kp": [[u, v, conf] x26] | null,
   "skeleton": [[u, v] x24] | null, "note": str | null}`` (pixel coordinates of the sent, scaled
   image; ``note`` says why a pose's skeleton is not drawn on that view, e.g. it is uncalibrated)
 - ``{"type": "pose", "t_ns", "seq", "tracking", "frame", "joints": [[x, y, z] x24],
   "keypoints": [[x, y, z] x26], "latency_ms": float | null}``
 - ``{"type": "estop", "latched": bool}``
+- ``{"type": "sinks", "sinks": [{"name", "kind", "connected": bool | null, "device_fault": str}]}``
+  (when the outputs' states change; the hello has them too as ``"sinks"``: a hardware sink not
+  connected, or connected with a device fault, e.g. one servo in hardware error; ``connected``
+  is null for a sink without a device link)
 page → server: ``{"type": "estop"}`` latches the daemon's emergency stop
 (clearing is deliberately not offered on the page: use ``mocapd estop --clear``).
 
@@ -136,6 +140,7 @@ class PreviewServer:
         self.jpeg_width = jpeg_width
         self.on_estop = on_estop
         self.estop_latched = False
+        self.sink_states: list[dict] = []  # the outputs' states as last sent (set_sinks)
         self._clients: set[_Client] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._shutdown_event: asyncio.Event | None = None  # made by the loop once it serves
@@ -152,7 +157,7 @@ class PreviewServer:
         self._last_pose = None
         self._pose_scheduled = False  # one pending hand-over to the server loop at most
         self._wake = threading.Event()
-        self.stats = {"frames_sent": 0, "poses_sent": 0, "clients": 0}
+        self.stats = {"frames_sent": 0, "poses_sent": 0, "clients": 0, "sink_states_sent": 0}
         self._start_error: BaseException | None = None
 
     @classmethod
@@ -237,6 +242,17 @@ class PreviewServer:
         self.estop_latched = latched
         self._in_loop(self._broadcast, "estop", json.dumps({"type": "estop", "latched": latched}))
 
+    def set_sinks(self, states: list[dict]) -> None:
+        """Tell the pages the outputs' states (``Pipeline.sink_states``: each sink's name, kind,
+        ``connected`` and ``device_fault``); sent only when they changed, so the daemon may call
+        this at every wake."""
+        states = [dict(s) for s in states]
+        if states == self.sink_states:
+            return
+        self.sink_states = states
+        self.stats["sink_states_sent"] += 1
+        self._in_loop(self._broadcast, "sinks", json.dumps({"type": "sinks", "sinks": states}))
+
     def _in_loop(self, fn, *args) -> bool:
         """Hand ``fn(*args)`` to the server loop from another thread; False once the loop is
         gone. The loop can close between any check and the call (stop() from another thread),
@@ -304,7 +320,7 @@ class PreviewServer:
         self._clients.add(client)
         self.stats["clients"] = len(self._clients)
         hello = {"type": "hello", "parents": SMPL_PARENTS.tolist(), "bones": [list(b) for b in HALPE_BONES],
-                 "estop": self.estop_latched}
+                 "estop": self.estop_latched, "sinks": self.sink_states}
         sender = None
         try:  # (the hello too: a page gone before it is read must not stay among the clients)
             await ws.send(json.dumps(hello))

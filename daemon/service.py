@@ -677,6 +677,8 @@ class Service:
             if self.endpoints_down and self._retry_endpoints(now):  # a port that was taken, freed
                 next_status = now  # (STATUS= drops its "not served" at once)
             p = self.pipeline
+            if self.preview is not None:  # (sent to the pages only when changed)
+                self.preview.set_sinks(p.sink_states())
             if not self.ready_sent and p.first_frame:
                 self.ready_sent = True
                 self.notify.ready(self._status_line())

@@ -684,6 +684,20 @@ class HardwareSink(Sink):
                 "link_utilisation": round(self.budget.utilisation, 3)}
 
 
+def sink_states(sinks) -> list[dict]:
+    """What the preview page shows of each sink: ``name``, ``kind``, ``connected`` (None: a sink
+    without a link to connect) and ``device_fault`` (what the device reports of a part of the
+    rig while the link goes on: one servo in hardware error, a Maestro's error bits, an ODrive
+    node in error; "" when none)."""
+    out = []
+    for s in sinks:
+        c = getattr(s, "connected", None)
+        faults = getattr(getattr(s, "driver", None), "device_faults", None) or {}
+        out.append({"name": s.name, "kind": getattr(s, "kind", ""), "connected": None if c is None else bool(c),
+                    "device_fault": "; ".join(list(faults.values()))})
+    return out
+
+
 def estop_input_active(path: str, mode: str) -> bool:
     """Whether an e-stop input trips: ``exists`` (a file), ``high``/``low`` (a GPIO value file).
 

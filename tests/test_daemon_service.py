@@ -955,6 +955,28 @@ def test_an_estop_input_trip_reaches_the_service_its_page_and_status(tmp_path, c
                     "refused": (True, True), "cleared": (False, False)}
 
 
+def test_the_preview_page_follows_the_sinks_states(tmp_path, caplog):
+    """The page is told each output's state (connected, device fault) as it changes."""
+    pytest.importorskip("mocapd.daemon.preview")
+    comp, calls, builds = _recording_real_sinks(make_components(FakeRig(fps=100)))
+    text = write_cfg(tmp_path / "m.toml", extra=MAESTRO.format(extra="")).read_text()
+    (tmp_path / "p.toml").write_text(text.replace("[preview]\nenabled = false", "[preview]\nenabled = true\nport = 0"))
+    svc = Service(tmp_path / "p.toml", comp, Notifier(env={}))
+    seen = {}
+    why = "Maestro errors 0x0010: serial protocol error"
+
+    def script():
+        assert svc.started.wait(5)
+        seen["up"] = wait_until(lambda: svc.preview is not None and svc.preview.sink_states == [
+            {"name": "arm", "kind": "maestro", "connected": True, "device_fault": ""}], 3)
+        builds[0][0].driver.device_faults["errors"] = why  # (as its Get Errors reply sets it)
+        seen["fault"] = wait_until(lambda: svc.preview.sink_states[0]["device_fault"] == why, 2)
+        kill(signal.SIGTERM)
+
+    _run_with(svc, script, caplog)
+    assert seen == {"up": True, "fault": True}
+
+
 def test_a_refused_reload_names_the_key_in_status_until_a_reload_takes(tmp_path, caplog):
     """systemd's STATUS= (what `systemctl status` shows after `systemctl reload`) named only
     "reload refused: m.toml: 1 problem(s) in config", and an interval later nothing said that

@@ -232,6 +232,23 @@ def test_one_servos_hardware_error_is_reported_and_the_others_go_on(bus, caplog)
         s._shutdown(0.1)
 
 
+def test_the_preview_page_is_told_of_a_servos_hardware_error(bus):
+    """What the daemon hands the preview page of its outputs (sink_states): the faulted servo
+    while it lasts, nothing once it is back."""
+    from mocapd.daemon.sinks import sink_states
+
+    s = sink_on(bus, status_timeout_ms=200.0)
+    try:
+        t = run(s, 0.0, 0.6)
+        assert sink_states([s]) == [{"name": s.name, "kind": "dynamixel", "connected": True, "device_fault": ""}]
+        bus.overheat(2)
+        t = run(s, t, 0.6)
+        st = sink_states([s])[0]
+        assert st["connected"] is True and st["device_fault"].startswith("Dynamixel id 2: hardware error"), st
+    finally:
+        s._shutdown(0.1)
+
+
 def _status_of(sink):
     """What `mocapd status` prints of ``sink`` (its stats through the metrics scrape)."""
     from prometheus_client import generate_latest

@@ -99,6 +99,46 @@ def test_feed_hello_pose_frame_and_estop(server):
     assert len(server.pressed) == 1 and server.estop_latched
 
 
+def test_sink_states_go_out_in_the_hello_and_when_they_change(server):
+    """The outputs' states (a hardware sink not connected, or connected with a device fault: one
+    servo in hardware error, a Maestro's error bits) reach the page: in the hello, then in a
+    ``sinks`` message whenever they change (not again while they stay the same)."""
+    ok = [{"name": "arm", "kind": "dynamixel", "connected": True, "device_fault": ""},
+          {"name": "vmc", "kind": "vmc", "connected": None, "device_fault": ""}]
+    server.set_sinks(ok)
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:
+        assert recv_type(ws, "hello")["sinks"] == ok
+        fault = [dict(ok[0], device_fault="Dynamixel id 2: hardware error (overheating): its torque is off"), ok[1]]
+        server.set_sinks(fault)
+        assert recv_type(ws, "sinks")["sinks"] == fault
+        server.set_sinks(fault)  # the same states again: not sent again
+        down = [dict(ok[0], connected=False), ok[1]]
+        server.set_sinks(down)
+        assert recv_type(ws, "sinks")["sinks"] == down
+        assert server.stats["sink_states_sent"] == 3  # ok, fault, down
+    with connect(f"ws://127.0.0.1:{server.port}/ws") as ws:  # a page that joins later
+        assert recv_type(ws, "hello")["sinks"] == down
+
+
+def test_page_shows_a_sinks_device_fault_and_not_connected(server, browser):
+    server.set_sinks([{"name": "arm", "kind": "dynamixel", "connected": True,
+                       "device_fault": "Dynamixel id 2: hardware error (overheating)"},
+                      {"name": "legs", "kind": "odrive", "connected": False, "device_fault": ""},
+                      {"name": "vmc", "kind": "vmc", "connected": None, "device_fault": ""}])
+    browser.navigate(server.url)
+    browser.wait_for("document.getElementById('conn').textContent === 'live'")
+    browser.wait_for("document.getElementById('sink-arm') !== null")
+    arm = browser.evaluate("document.getElementById('sink-arm').textContent")
+    assert arm == "arm: device fault: Dynamixel id 2: hardware error (overheating)", arm
+    assert browser.evaluate("document.getElementById('sink-arm').className") == "badge warn"
+    assert browser.evaluate("document.getElementById('sink-legs').textContent") == "legs: not connected"
+    assert browser.evaluate("document.getElementById('sink-legs').className") == "badge off"
+    assert browser.evaluate("document.getElementById('sink-vmc')") is None  # (no link, nothing to say)
+    server.set_sinks([{"name": "arm", "kind": "dynamixel", "connected": True, "device_fault": ""}])
+    browser.wait_for("document.getElementById('sink-legs') === null")
+    assert browser.evaluate("document.getElementById('sink-arm').className") == "badge on"
+
+
 def test_feed_refuses_pages_of_other_origins(server):
     """A foreign page open in the same browser could read the camera JPEGs and press the
     e-stop: only the page's own origins (and clients without an Origin) reach the feed."""

@@ -118,6 +118,23 @@ function setEstop(latched) {
   b.textContent = latched ? "E-STOP LATCHED" : "EMERGENCY STOP";
 }
 
+// the outputs that have something to say: a hardware sink not connected, or connected with a
+// device fault (one servo in hardware error, ...); a sink without a device link (connected null)
+// shows nothing
+function setSinks(sinks) {
+  const box = $("sinks");
+  box.replaceChildren();
+  for (const s of sinks || []) {
+    if (s.connected === null || s.connected === undefined) continue;
+    const el = document.createElement("span");
+    el.id = "sink-" + s.name;
+    if (!s.connected) { el.className = "badge off"; el.textContent = s.name + ": not connected"; }
+    else if (s.device_fault) { el.className = "badge warn"; el.textContent = s.name + ": device fault: " + s.device_fault; }
+    else { el.className = "badge on"; el.textContent = s.name; }
+    box.appendChild(el);
+  }
+}
+
 let ws = null;
 function connect() {
   ws = new WebSocket(`ws://${location.host}/ws`);
@@ -128,7 +145,7 @@ function connect() {
   };
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
-    if (m.type === "hello") { state.parents = m.parents; state.bones = m.bones; setEstop(m.estop); }
+    if (m.type === "hello") { state.parents = m.parents; state.bones = m.bones; setEstop(m.estop); setSinks(m.sinks); }
     else if (m.type === "frame") {
       const p = camPanel(m.camera); p.msg = m; p.img.src = "data:image/jpeg;base64," + m.jpeg_b64;
     } else if (m.type === "pose") {
@@ -140,6 +157,7 @@ function connect() {
       if (m.latency_ms != null) $("latency").textContent = m.latency_ms.toFixed(0) + " ms";
       window.__poses = (window.__poses || 0) + 1;
     } else if (m.type === "estop") setEstop(m.latched);
+    else if (m.type === "sinks") setSinks(m.sinks);
   };
 }
 
