@@ -47,7 +47,7 @@ def test_vmc_time_steps_with_the_poses_after_long_uptime():
     uptime still step by 1/60 s (as float32 seconds since boot they stepped by 15.6 or 23.4 ms)."""
     from pythonosc.osc_bundle import OscBundle
 
-    from mocapd.drivers.outputs.vmc import VmcSink
+    from mocapd.drivers.outputs.vmc import VmcClock, VmcSink
 
     sent = []
 
@@ -63,6 +63,7 @@ def test_vmc_time_steps_with_the_poses_after_long_uptime():
     (s,) = build_sinks([OutputConfig(kind="vmc")])
     assert isinstance(s, VmcSink)
     s.sock = Sock()
+    s.clock = VmcClock(s.addr)  # (not the target's, which other tests' sinks went on)
     t0 = 28 * 3600 * 10**9
     for k in range(6):
         s._handle(make_pose(t_ns=t0 + k * 16_666_667))
@@ -84,8 +85,11 @@ def _vmc_times(poses_ns):
         def close(self):
             pass
 
+    from mocapd.drivers.outputs.vmc import VmcClock
+
     (s,) = build_sinks([OutputConfig(kind="vmc")])
     s.sock = Sock()
+    s.clock = VmcClock(s.addr)  # (not the target's, which other tests' sinks went on)
     for t in poses_ns:
         s._handle(make_pose(t_ns=t))
     return np.array([OscBundle(d).content(0).params[0] for d in sent])
@@ -106,6 +110,51 @@ def test_vmc_time_goes_on_across_a_clock_that_steps_back():
     np.testing.assert_allclose(np.diff(ts[:10]), 1 / 60, atol=1e-6)  # (across the step too)
     np.testing.assert_allclose(ts[10] - ts[9], 1.0, atol=1e-5)
     np.testing.assert_allclose(np.diff(ts[10:]), 1 / 60, atol=1e-6)
+
+
+def test_vmc_time_goes_on_across_a_reload_for_the_same_target():
+    """A reload (SIGHUP) builds new sinks: a new VmcSink's /VMC/Ext/T began at 0 again, and VMC
+    receivers take it for a monotonic clock. A new sink for the same host and port goes on
+    from where the last one was (the poses' times across the reload's gap); another target
+    counts from its own first pose."""
+    from pythonosc import dispatcher, osc_server
+
+    got: list[tuple[int, float]] = []  # (which receiver, /VMC/Ext/T)
+    servers = []
+    for k in range(2):
+        d_k = dispatcher.Dispatcher()
+        d_k.map("/VMC/Ext/T", lambda addr, t, k=k: got.append((k, t)))
+        srv = osc_server.ThreadingOSCUDPServer(("127.0.0.1", 0), d_k)
+        threading.Thread(target=srv.serve_forever, daemon=True).start()
+        servers.append(srv)
+    p = 16_666_667
+    t0 = 50 * 10**9
+
+    def send(port, times):
+        (s,) = build_sinks([OutputConfig(kind="vmc", udp_port=port, queue=64)])
+        s.start()
+        try:
+            n = len(got)
+            for t in times:
+                s.submit(make_pose(t_ns=t))
+                time.sleep(0.002)
+            assert wait_for(lambda: len(got) == n + len(times)), got
+        finally:
+            s.stop(1.0)
+
+    try:
+        a, b = (srv.server_address[1] for srv in servers)
+        send(a, [t0 + k * p for k in range(5)])
+        send(a, [t0 + k * p for k in range(35, 40)])  # the reload took 30 frames
+        send(b, [t0 + k * p for k in range(40, 42)])  # another receiver
+        ts = np.array([t for srv, t in got if srv == 0])
+        assert len(ts) == 10 and (np.diff(ts) > 0).all(), ts
+        np.testing.assert_allclose(ts[5] - ts[4], 31 * p * 1e-9, atol=1e-5)
+        np.testing.assert_allclose([t for srv, t in got if srv == 1], [0.0, p * 1e-9], atol=1e-6)
+    finally:
+        for srv in servers:
+            srv.shutdown()
+            srv.server_close()
 
 
 def test_vmc_default_target():

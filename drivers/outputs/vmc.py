@@ -2,8 +2,9 @@
 
 One OSC bundle per pose, in this order (as SlimeVR and other senders do):
 
-- ``/VMC/Ext/T ,f`` time in seconds: the pose's capture time since the sink's first pose
-  (a float32 of the monotonic clock, seconds since boot, would step by 15.6 or 23.4 ms
+- ``/VMC/Ext/T ,f`` time in seconds: the pose's capture time since the first pose sent to
+  that target (host, port) by this process, a reload's new sink going on where the last one
+  was (:class:`VmcClock`) (a float32 of the monotonic clock, seconds since boot, would step by 15.6 or 23.4 ms
   at 60 fps after a day's uptime, and by 0 or 62.5 ms after 12 days); monotonic: where
   the poses' clock steps back (a camera restarted) it goes on one pose interval (at most
   ``MAX_T_STEP_NS``) after the last one sent;
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import socket
+import threading
 import time
 
 import numpy as np
@@ -105,6 +107,47 @@ def _udp_socket(family: int) -> socket.socket:
     return sock
 
 
+class VmcClock:
+    """/VMC/Ext/T of one target: seconds since the first pose sent there, monotonic. One per
+    (host, port) for the process (:meth:`for_target`): a reload (SIGHUP) builds a new sink,
+    whose T began at 0 again, and VMC receivers take it for a monotonic clock; the new sink for
+    the same target goes on from this one. Where the poses' clock steps back (a camera
+    restarted) T goes on one pose interval (at most ``MAX_T_STEP_NS``) after the last one."""
+
+    _by_target: dict[tuple, VmcClock] = {}
+    _registry_lock = threading.Lock()
+
+    def __init__(self, addr: tuple) -> None:
+        self.addr = addr
+        self._lock = threading.Lock()  # (an old sink still sending while its successor starts)
+        self._t0_ns: int | None = None  # T counts from the first pose sent
+        self._last_ns = 0  # the latest pose time sent
+        self._step_ns = 0  # the latest interval between poses sent (where T goes on after a step back)
+
+    @classmethod
+    def for_target(cls, addr: tuple) -> VmcClock:
+        with cls._registry_lock:
+            return cls._by_target.setdefault(tuple(addr), cls(tuple(addr)))
+
+    def t_s(self, ts: int) -> float:
+        """T for a pose captured at ``ts`` (ns)."""
+        with self._lock:
+            if self._t0_ns is None:
+                self._t0_ns = ts
+            elif ts < self._last_ns:
+                # the poses' clock went back (a camera restarted, a clock reset): receivers take
+                # /VMC/Ext/T for a monotonic clock, so it goes on one pose interval after the last
+                step = min(self._step_ns or MAX_T_STEP_NS, MAX_T_STEP_NS)
+                log.info("vmc %s:%d: pose times went back %.3f s (a camera's clock); /VMC/Ext/T goes on "
+                         "from %.3f s", *self.addr, (self._last_ns - ts) * 1e-9,
+                         (self._last_ns - self._t0_ns + step) * 1e-9)
+                self._t0_ns += ts - self._last_ns - step
+            elif ts > self._last_ns:
+                self._step_ns = ts - self._last_ns
+            self._last_ns = ts
+            return (ts - self._t0_ns) * 1e-9
+
+
 class VmcSink(EventSink):
     """Sends one VMC bundle per pose to ``host:udp_port`` (default 127.0.0.1:39539)."""
 
@@ -116,9 +159,7 @@ class VmcSink(EventSink):
         self.sock: socket.socket | None = None
         self.skipped_nonfinite = 0
         self.bytes_sent = 0
-        self._t0_ns: int | None = None  # /VMC/Ext/T counts from the first pose sent
-        self._last_ns = 0  # the latest pose time sent
-        self._step_ns = 0  # the latest interval between poses sent (where T goes on after a step back)
+        self.clock = VmcClock.for_target(self.addr)  # /VMC/Ext/T, carried across reloads
         self.send_errors = 0  # bundles the network refused (no route: the Wi-Fi is down, ...)
         self._failing: str | None = None  # the refusal being reported (logged once, not per pose)
         self._unsent = 0  # bundles refused since the last one that went out
@@ -175,21 +216,7 @@ class VmcSink(EventSink):
         if not np.isfinite(f32).all():  # OSC floats are 32-bit: a value beyond their range is
             self.skipped_nonfinite += 1  # no bone either (pythonosc raised OverflowError on it)
             return
-        ts = int(pose.timestamp_ns)
-        if self._t0_ns is None:
-            self._t0_ns = ts
-        elif ts < self._last_ns:
-            # the poses' clock went back (a camera restarted, a clock reset): receivers take
-            # /VMC/Ext/T for a monotonic clock, so it goes on one pose interval after the last
-            step = min(self._step_ns or MAX_T_STEP_NS, MAX_T_STEP_NS)
-            log.info("vmc %s:%d: pose times went back %.3f s (a camera's clock); /VMC/Ext/T goes on "
-                     "from %.3f s", *self.addr, (self._last_ns - ts) * 1e-9,
-                     (self._last_ns - self._t0_ns + step) * 1e-9)
-            self._t0_ns += ts - self._last_ns - step
-        elif ts > self._last_ns:
-            self._step_ns = ts - self._last_ns
-        self._last_ns = ts
-        data = build_bundle(pose, (ts - self._t0_ns) * 1e-9, bones)
+        data = build_bundle(pose, self.clock.t_s(int(pose.timestamp_ns)), bones)
         if time.monotonic() - self._resolved_at >= RESOLVE_EVERY_S:
             self._refresh_address()
         try:
