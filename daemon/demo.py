@@ -380,7 +380,7 @@ def main(args) -> int:
     from mocapd.daemon.pipeline import default_components
     from mocapd.daemon.replay import (
         format_table,
-        results_to_arrays,
+        poses_arrays,
         run_replay,
         summary_rows,
     )
@@ -442,7 +442,7 @@ def main(args) -> int:
                          max_frames=args.max_frames, preview=preview, components=comp)
     if not run.results:
         raise MocapError("the demo processed no frame")
-    poses = save_poses(out / "poses.npz", results_to_arrays(run.results, run.cameras, gender=run.extra.get("gender")))
+    poses = save_poses(out / "poses.npz", poses_arrays(run))
     rows = summary_rows(run) + (synced.rows() if synced else [])
     if not args.no_video:
         body = load_body_model(cfg.fitting.body)

@@ -492,6 +492,7 @@ class _CameraWorker:
         # is dropped for the fit: frame_period_s)
         self._intervals: collections.deque = collections.deque(maxlen=120)
         self._stamp_ns: int | None = None
+        self._nominal_s: float | None = None  # the last source's own period (kept once it is closed)
 
     def _note_stamp(self, ts: int) -> None:
         if self._stamp_ns is not None and ts > self._stamp_ns:
@@ -499,18 +500,27 @@ class _CameraWorker:
         self._stamp_ns = ts
 
     def frame_period_s(self) -> float | None:
-        """This camera's frame period: its source's own (a file's rate, a recording's), else
-        the median interval of its latest frame stamps (None before two frames)."""
-        nominal = getattr(self.src, "frame_period_s", None)
+        """This camera's frame period: its source's own (a file's rate, a recording's; the last
+        one's once it is closed: a replay asks after the end), else the median interval of its
+        latest frame stamps (None before two frames)."""
+        src = self.src
+        if src is not None:
+            self._note_nominal(src)
+        if self._nominal_s:
+            return self._nominal_s
+        d = list(self._intervals)
+        return float(np.median(d)) * 1e-9 if d else None
+
+    def _note_nominal(self, src) -> None:
+        """Keep ``src``'s own frame period, if it says one (:meth:`frame_period_s`)."""
+        nominal = getattr(src, "frame_period_s", None)
         if callable(nominal):
             try:
                 p = nominal()
             except Exception:  # noqa: BLE001 - a source that cannot say: measured instead
                 p = None
             if p:
-                return float(p)
-        d = list(self._intervals)
-        return float(np.median(d)) * 1e-9 if d else None
+                self._nominal_s = float(p)
 
     def prepare(self) -> None:
         """Load this camera's detector (slow: done for every camera before any source starts,
@@ -547,6 +557,7 @@ class _CameraWorker:
             if src is not None:
                 self._late_closed += getattr(src, "late_skipped", 0)
         if src is not None:
+            self._note_nominal(src)  # (asked for after the end: a replay's POSES.npz rate)
             try:
                 src.close()
             except Exception as e:

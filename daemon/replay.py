@@ -12,7 +12,8 @@ POSES.npz (written with fixed zip metadata, uncompressed, no pickles):
 ``kp2d (C,T,26,2)``, ``kp2d_conf (C,T,26)``, ``kp3d (T,26,3)``,
 ``kp3d_conf (T,26)``, ``timestamps_ns (T,)``, ``tracking (T,)`` (str:
 tracking / lost / reacquired / none), plus ``cameras (C,)``, ``frame``,
-``mocap_framerate`` and ``gender`` (AMASS-style). One row per frame set; a
+``mocap_framerate`` (the sources' own rate, :func:`poses_arrays`; the rows' median interval
+when they say none) and ``gender`` (AMASS-style). One row per frame set; a
 row without a pose holds NaN (and ``tracking`` says why). ``gender`` is the fitting body
 model's (``BodyModel.gender``: a user's SMPL file's ``gender`` key, else its official file
 name, SMPL_FEMALE / basicModel_f_lbs_... and so on; the open body's is "neutral"), and
@@ -269,6 +270,15 @@ def results_to_arrays(results: list[FrameResult], cameras: list[str], fps: float
         "cameras": np.array(cameras, dtype="<U64"), "frame": np.array(frame, dtype="<U64"),
         "mocap_framerate": np.array(round(fps, 6)), "gender": np.array(gender or "neutral", dtype="<U16"),
     }
+
+
+def poses_arrays(run: ReplayRun) -> dict:
+    """The POSES.npz arrays of ``run``: its rows at the rig's frame rate where the pipeline knew
+    it (``Pipeline.frame_period_s``, the sources' own rate: the median interval of the rows
+    understated a realtime replay that dropped frames), else the rows' median interval."""
+    period = run.extra.get("frame_period_s")
+    fps = snap_rate(1.0 / period) if period else None
+    return results_to_arrays(run.results, run.cameras, fps=fps, gender=run.extra.get("gender"))
 
 
 # ------------------------------------------------------------------ run
@@ -624,6 +634,7 @@ def run_replay(cfg: Config, *, fast: bool = True, calibration: dict | None = Non
                      {"multiview": pipe.multiview, "lossless": fast, "incomplete": incomplete,
                       "skipped": skipped, "skipped_depth": skipped_depth, "before_start": before_start, **timing,
                       "gender": getattr(body, "gender", None), "output_losses": pipe.output_losses(),
+                      "frame_period_s": pipe.frame_period_s(),
                       "estop": (pipe.estop_reason or "estop") if pipe.estopped else ""},
                      pipe.calibration_in_use())
 
@@ -893,7 +904,7 @@ def main(args) -> int:
     if gender is None:
         log.info("%s: gender \"neutral\": the body model %s does not say its gender (no gender key, not an "
                  "official SMPL file name)", args.out_poses, cfg.fitting.body)
-    save_npz_deterministic(args.out_poses, results_to_arrays(run.results, run.cameras, gender=gender))
+    save_npz_deterministic(args.out_poses, poses_arrays(run))
     print(format_table(summary_rows(run) + (synced.rows() if synced else [])))
     print(f"poses: {args.out_poses}" + (f"\nrecording: {run.recording}" if run.recording else ""))
     if losses := run.extra.get("output_losses"):  # a take that lost frames is no success (exit status 1)

@@ -720,6 +720,38 @@ def test_a_realtime_replay_that_decodes_slower_than_its_rate_keeps_its_timing(tm
     assert run.summary["e2e"]["p99"] < 100.0
 
 
+def test_a_realtime_replay_that_drops_frames_gives_poses_npz_the_files_rate(tmp_path, monkeypatch):
+    """POSES.npz's mocap_framerate came from the median interval of its rows: a realtime replay
+    that drops every other frame (its decoder at half the rate) wrote 50 for a 100 fps take. It
+    is the pipeline's frame period (the source's own rate) where known."""
+    import time as _time
+
+    import cv2
+
+    from mocapd.daemon.config import validate_dict
+    from mocapd.daemon.replay import poses_arrays
+
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for i in range(40):
+        cv2.imwrite(str(folder / f"f{i:03d}.png"), np.full((24, 32, 3), i * 4, np.uint8))
+    imread = cv2.imread
+
+    def slow(p, *a):  # decoding takes two frame periods; a skipped image is not decoded
+        _time.sleep(0.02)
+        return imread(p, *a)
+
+    monkeypatch.setattr(cv2, "imread", slow)
+    cfg = validate_dict({"cameras": [{"name": "imgs", "kind": "images", "path": str(folder), "fps": 100,
+                                      "realtime": True}],
+                         "recording": {"enabled": False}, "outputs": []}, "<test>")  # fmt: skip
+    run, err = _in_thread(lambda: run_replay(cfg, fast=False, components=_real_video_components(FakeRig())), 60)
+    assert err is None and run.stats["drops"]["late:imgs"] >= 5
+    ts = np.array([r.timestamp_ns for r in run.results])
+    assert np.median(np.diff(ts)) >= 15e6  # (the rows themselves: half the rate or less)
+    assert float(poses_arrays(run)["mocap_framerate"]) == 100.0, run.extra.get("frame_period_s")
+
+
 def test_a_realtime_replay_of_two_views_keeps_its_sets_whole_while_one_drops_frames(tmp_path, monkeypatch):
     """Two cameras played in real time, each decoding slower than its rate: each drops the
     frames past its time, on its own they dropped different ones, and the grouper got views
