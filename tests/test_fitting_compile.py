@@ -4,6 +4,7 @@ until the kernels are ready, then switches; "wait" compiles first. Python twins 
 from __future__ import annotations
 
 import logging
+import os
 import subprocess
 import sys
 import textwrap
@@ -140,6 +141,65 @@ def test_numpy_path_compiles_nothing(tmp_path):
     # a few ms a frame (the median of four, so one descheduled frame does not count); a lazy
     # compile would take seconds
     assert float(r.stdout.split("ms ")[1]) < 500
+
+
+@pytest.mark.parametrize("compile_mode", ["wait", "background"])
+def test_multi_view_frames_compile_nothing_once_the_kernels_are_ready(compile_mode):
+    """Frames as the pipeline hands them over: triangulated keypoints with each camera's 2D
+    keypoints (``uv_px``, L2D on several views, a view dropping out, a keypoint missing in one
+    view), the shape fitted and then fixed. Once the kernels are ready (compiled or loaded
+    from the cache), no frame may compile one: a lazy compile on a frame stalls the daemon for
+    seconds (and one still running at exit can abort it)."""
+    code = textwrap.dedent(f"""
+        import threading
+        import numpy as np
+        from numba.core import dispatcher
+        seen = []
+        orig = dispatcher.Dispatcher.compile
+        def rec(self, sig):
+            seen.append((threading.current_thread().name, self.py_func.__name__, str(sig)))
+            return orig(self, sig)
+        dispatcher.Dispatcher.compile = rec
+        from mocapd.calibration.camera import CameraModel
+        from mocapd.daemon.config import FittingConfig
+        from mocapd.fitting.rotations import rotvec_to_rotmat
+        from mocapd.fitting.streaming import StreamingFitter
+        from mocapd.fitting.toy_body import make_toy_body
+        from mocapd.fitting.types import Keypoints3D
+        toy = make_toy_body()
+        K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
+        centre = np.array([0.0, 0.9, 0.0])
+        cams = {{}}
+        for name, yaw in (("a", 0.0), ("b", 1.2), ("c", -1.2)):
+            R = rotvec_to_rotmat(np.array([0.0, yaw, 0.0]))
+            cams[name] = CameraModel(name, K, np.array([0.02, -0.01, 0, 0, 0]), (1280, 720), R,
+                                     np.array([0, 0, 3.5]) - R @ centre)
+        f = StreamingFitter(toy, FittingConfig(iters=5), shape_frames=5, compile="{compile_mode}")
+        assert f.wait_compiled(600)
+        rng = np.random.default_rng(0)
+        ready = len(seen)
+        for t in range(12):
+            th = np.zeros((24, 3)); th[18, 1] = 0.3 + 0.05 * t
+            xyz = toy.keypoints(th, None, centre, 1.0)[0]
+            names = ("a", "b", "c") if t % 4 else ("a", "c")  # a view dropping out now and then
+            uv, uc = [], []
+            for n in names:
+                uv.append(cams[n].project(xyz) + rng.normal(0, 1.0, (26, 2)))
+                uc.append(np.full(26, 0.9))
+            uv, uc = np.array(uv), np.array(uc)
+            uv[0, 5] = np.nan  # a keypoint one view did not see
+            uc[0, 5] = 0.0
+            conf = np.ones(26); conf[7] = 0.0
+            kp = Keypoints3D(timestamp_ns=t * 16_666_667, xyz_m=xyz + rng.normal(0, 0.01, (26, 3)), conf=conf,
+                             frame="world", cameras=names, uv_px=uv, uv_conf=uc, seq=t)
+            pose = f.fit(kp, cams)
+        assert pose.tracking == "tracking" and f.path == "compiled", (pose.tracking, f.path)
+        print("compiles", seen[ready:])
+    """)
+    env = {**os.environ}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=900, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "compiles []" in r.stdout, r.stdout[-3000:]
 
 
 def test_python_twin_matches_kernel():
