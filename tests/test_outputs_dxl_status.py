@@ -6,6 +6,7 @@ with one status packet per id in order, the way X-series servos do: Present Posi
 bytes) where the servo is (it reaches each goal at once), Hardware Error Status (70) its
 error bits."""
 
+import logging
 import os
 import select
 import struct
@@ -311,7 +312,34 @@ def test_a_servo_rebooted_between_an_enable_and_the_next_health_read_is_not_take
         t = run(s, t, 1.1)
         assert wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 1})
         assert s.stats()["device_fault"] == ""
-        assert bus.health_reads[-1] == (70, 1)  # none faulted: the one byte again
+        assert bus.health_reads[-1] == (64, 7)  # the torque on: its register read with the error's
+        s.estop("test")
+        t = run(s, t, 0.6)
+        assert bus.health_reads[-1] == (70, 1)  # off and none faulted: the one byte
+    finally:
+        s._shutdown(0.1)
+
+
+def test_a_servo_whose_power_dipped_is_found_limp_and_the_chain_enabled_again(bus, caplog):
+    """A brown-out restarts a servo: torque off, no hardware error, and it answers again before
+    status_misses reads were missed. Its goals went on being sent and did nothing: the limb hung
+    limp while the sink said it drove it. The health read takes Torque Enable with the error
+    while the torque is on; off while it should be on is a device fault, and the reconnect
+    switches it on again from where it is (a Goal Position write of its present position first)."""
+    s = sink_on(bus, status_timeout_ms=200.0)
+    try:
+        t = run(s, 0.0, 0.6)
+        assert wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 1})
+        with caplog.at_level(logging.WARNING):
+            bus.reboot(2)
+            bus.present[2] = 1500  # it sagged while limp
+            t = run(s, t, 0.6)  # the read at 1.0 finds it
+            assert s.stats()["reconnects"] >= 1 or s.stats()["errors"] >= 1, s.stats()
+            t = run(s, t, 1.5)  # the reconnect's back-off, then the enable
+        assert "Dynamixel id 2: torque off though it was switched on" in caplog.text
+        assert wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 1})
+        assert 1500 in bus.goals[2]  # held where it was, then ramped
+        assert s.stats()["device_fault"] == ""
     finally:
         s._shutdown(0.1)
 

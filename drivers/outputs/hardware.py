@@ -945,6 +945,7 @@ class DynamixelDriver(Driver):
         # kept across reconnects (poll_status)
         self._hw_faults: dict[int, tuple[str, int]] = {}
         self._recheck: set[int] = set()  # faulted servos an enable sent Torque Enable to since
+        self._torque_on = False  # an enable switched the chain's torque on, no off since
 
     def _counts(self, commands) -> np.ndarray:
         per_unit = {"deg": 1 / 360.0, "rad": 1 / (2 * math.pi), "turns": 1.0}
@@ -982,6 +983,7 @@ class DynamixelDriver(Driver):
         self.link.write(dynamixel.sync_torque(self.index.tolist(), True, self.cfg.torque_address))
         # a servo in hardware error refuses it; one rebooted since takes it: the next health read says
         self._recheck = set(self._hw_faults)
+        self._torque_on = True
         # a silent one got it too: its answer after this is no reason to enable the chain again
         # (still silent, it is reported again after status_misses reads)
         for key in [k for k in self.device_faults if isinstance(k, tuple) and k[0] == "silent"]:
@@ -1000,6 +1002,7 @@ class DynamixelDriver(Driver):
         servo that refuses a length beyond its buffer goes on to the next header; one that would
         wait for that many bytes is not helped (not verified on X-series firmware)."""
         off = dynamixel.sync_torque(self.index.tolist(), False, self.cfg.torque_address)
+        self._torque_on = False
         cut = self._discard_queued()
         self.link.write(off * (self.off_copies() if cut else 1))
 
@@ -1014,6 +1017,7 @@ class DynamixelDriver(Driver):
         super().open()
         self._next_status, self._misses = 0.0, dict.fromkeys(self.index.tolist(), 0)
         self._present: dict[int, int] | None = None  # what enable() read, for read_positions
+        self._torque_on = False
 
     def read_positions(self):
         """Present Position (X series 132, 4 bytes, signed counts), as read by :meth:`enable` just
@@ -1088,19 +1092,22 @@ class DynamixelDriver(Driver):
             return
         self._next_status = now + period
         ids = self.index.tolist()
-        # while a servo is faulted, the read spans Torque Enable to Hardware Error Status (X
-        # series 64..70, 7 bytes): a servo rebooted between an enable and this read reports no
-        # error, and only its torque says whether that enable switched it on
-        # (_hardware_error_gone). Healthy, the one byte: at 57600 baud the span's 6 more bytes a
-        # servo cost 6.3 ms of the half-duplex bus a read for 6 servos.
+        # while the torque is on (or a servo is faulted) the read spans Torque Enable to Hardware
+        # Error Status (X series 64..70, 7 bytes): a servo whose power dipped restarts with its
+        # torque off and no error, limp while its goals were still sent (_torque_lost); one
+        # rebooted between an enable and this read reports no error either, and only its torque
+        # says whether that enable switched it on (_hardware_error_gone). Off (an e-stop), the
+        # one byte: at 57600 baud the span's 6 more bytes a servo cost 6.3 ms of the
+        # half-duplex bus a read for 6 servos.
         first, length = self.cfg.hardware_error_address, 1
         span = self.cfg.hardware_error_address - self.cfg.torque_address + 1
-        if self._hw_faults and 1 < span <= 16:
+        if (self._hw_faults or self._torque_on) and 1 < span <= 16:
             first, length = self.cfg.torque_address, span
         # (whatever came late after the last read is stale: dropped, not this read's answer)
         got = self._sync_read(first, length)
         silent: dict[int, str] = {}  # the servos with status_misses reads in a row without a reading
         back = []  # servos reported silent that answer again
+        limp = []  # healthy servos whose torque is off while the chain's is on
         for i in ids:
             err, data = got.get(i, (0, b""))
             if i not in got or err & 0x7F or len(data) != length:
@@ -1130,7 +1137,22 @@ class DynamixelDriver(Driver):
                 self._hardware_error(i, hw)
             elif i in self._hw_faults:
                 self._hardware_error_gone(i, bool(data[0]) if length > 1 else None)
+            elif self._torque_on and length > 1 and not data[0]:
+                limp.append(i)
         self._silent_servos(silent, back)
+        self._torque_lost(limp)
+
+    def _torque_lost(self, limp: list[int]) -> None:
+        """Servos that report no error and no silence but their torque off while the chain's is
+        on: their power dipped (a brown-out under load, a loose connector) and they restarted,
+        torque off, answering again before ``status_misses`` reads were missed; the goals sent
+        to them since did nothing. A device fault: the reconnect enables the chain again from
+        where each servo is, as for a servo whose silence ended (:meth:`_silent_servos`)."""
+        if limp:
+            ids = ", ".join(str(i) for i in limp)
+            raise DeviceIOError(f"Dynamixel id {ids}: torque off though it was switched on, with no hardware error "
+                                "(its power dipped and it restarted?): the chain is enabled again from where each "
+                                "servo is")
 
     def _silent_servos(self, silent: dict[int, str], back: list[int]) -> None:
         """Servos without a reading for ``status_misses`` reads in a row: each one reported (in
