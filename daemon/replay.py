@@ -89,6 +89,10 @@ def add_arguments(p) -> None:
     p.add_argument("--sync-ref", default=None, metavar="CAMERA",
                    help="the camera --sync times the others against (default: the first)")
     p.add_argument("--preview", action="store_true", help="serve the live preview page while replaying")
+    p.add_argument("--poses", metavar="TOPIC", default=None,
+                   help="one MCAP input: send the poses it recorded on TOPIC to the outputs instead of fitting "
+                        "its frames (/pose_refined: the refined poses of `mocapd refine`'s <stem>.refined.mcap; "
+                        "/pose: the realtime ones), at the recorded timing; --out-poses gets them as a POSES.npz")
 
 
 # ------------------------------------------------------------------ config
@@ -754,6 +758,8 @@ def main(args) -> int:
     if args.max_frames is not None and args.max_frames < 1:
         raise ConfigError(f"--max-frames {args.max_frames}: at least 1")
     base = load_config(args.config) if args.config else None
+    if getattr(args, "poses", None):  # (a caller's own Namespace may not have --poses)
+        return _main_poses(args, base)
     names = args.names.split(",") if args.names else None
     cfg = replay_config(args.inputs, base, realtime=args.realtime, names=names, outputs=not args.no_outputs)
     _check_not_a_file_output(cfg, {"--out-poses": args.out_poses, "--out-recording": args.out_recording})
@@ -789,6 +795,47 @@ def main(args) -> int:
     print(format_table(summary_rows(run) + (synced.rows() if synced else [])))
     print(f"poses: {args.out_poses}" + (f"\nrecording: {run.recording}" if run.recording else ""))
     if losses := run.extra.get("output_losses"):  # a take that lost frames is no success (exit status 1)
+        print("mocapd replay: " + "; ".join(f"output {n} lost data: {why}" for n, why in losses.items()),
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def _main_poses(args, base: Config | None) -> int:
+    """``mocapd replay REC.mcap --poses TOPIC``: the recorded poses to the outputs
+    (:mod:`mocapd.daemon.replay_poses`)."""
+    from mocapd.daemon.cli_record import _Stop
+    from mocapd.daemon.replay_poses import run_pose_replay
+    from mocapd.daemon.replay_poses import summary_rows as pose_rows
+    from mocapd.drivers.recording import MAGIC
+
+    topic = args.poses if args.poses.startswith("/") else "/" + args.poses
+    if len(args.inputs) != 1:
+        raise ConfigError(f"--poses: one MCAP recording, not {len(args.inputs)} inputs")
+    src = Path(args.inputs[0]).expanduser()
+    if not src.is_file():
+        raise ConfigError(f"{src}: no such file")
+    with open(src, "rb") as f:
+        if f.read(len(MAGIC)) != MAGIC:
+            raise ConfigError(f"--poses {topic}: {src} is not an MCAP recording (--poses plays a recording's "
+                              "poses: a `mocapd refine` job's <stem>.refined.mcap, a daemon's or replay's take)")
+    for flag, given in (("--out-recording", args.out_recording), ("--sync", getattr(args, "sync", False)),
+                        ("--calib", args.calib), ("--names", args.names), ("--preview", args.preview)):
+        if given:
+            raise ConfigError(f"{flag}: not with --poses (the recorded poses go to the outputs as they are: "
+                              "no frame is read, fitted or recorded)")
+    cfg = (base or load_config(None))
+    if args.no_outputs:
+        cfg = cfg.model_copy(update={"outputs": []})
+    _check_not_a_file_output(cfg, {"--out-poses": args.out_poses})
+    with _Stop("writing what was played", log) as st:
+        run = run_pose_replay(cfg, src, topic, realtime=args.realtime, max_frames=args.max_frames, stop=st.event)
+    if not run.results:
+        raise MocapError(f"{src}: no pose on {topic} was played")
+    save_npz_deterministic(args.out_poses, results_to_arrays(run.results, [], gender=run.extra.get("gender")))
+    print(format_table(pose_rows(run)))
+    print(f"poses: {args.out_poses}")
+    if losses := run.extra.get("output_losses"):
         print("mocapd replay: " + "; ".join(f"output {n} lost data: {why}" for n, why in losses.items()),
               file=sys.stderr)
         return 1

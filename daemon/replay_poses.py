@@ -1,0 +1,188 @@
+"""``mocapd replay REC.mcap --poses TOPIC``: a recording's poses, as recorded, to the outputs.
+
+What a take's frames are not fitted again for: the poses a recording holds on one topic
+(``/pose``, the realtime fit; ``/pose_refined``, what ``mocapd refine`` added to its
+``<stem>.refined.mcap``) are handed to the config's ``[[outputs]]`` through the same sinks,
+fan-out and e-stop latch as a replay's fitted poses (each sink's own safety layer, slew
+limits and watchdog included), at the recording's timing: pose k goes out
+``(t_k - t_0)`` after the first. Played as fast as possible (every pose to each file
+output, nothing dropped) only when every enabled output is a file (bvh, amass) and
+``--realtime`` is not given; a live output (VMC, websocket, hardware) always gets the take
+at its recorded timing (as fast as possible it would see only the last poses).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from mocapd.daemon.config import FILE_OUTPUT_KINDS, Config
+from mocapd.daemon.errors import MocapError
+
+log = logging.getLogger("mocapd.replay")
+
+
+def _finite(p) -> bool:
+    return bool(np.isfinite(p.pose_aa).all() and np.isfinite(p.trans_m).all() and np.isfinite(p.scale)
+                and p.scale > 0 and np.isfinite(p.joints_m).all())
+
+
+def recorded_poses(path: str | Path, topic: str) -> tuple[list, dict]:
+    """The poses on ``topic`` of a recording in time order, and what was left out
+    (``{"bad": [why], "not_finite": n, "incomplete": why}``). MocapError when there are
+    none, naming the pose topics the recording has."""
+    from mocapd.drivers.recording import UNDECODABLE, decode_pose, iter_recording, recording_topics
+
+    path = Path(path)
+    scan = iter_recording(path, topics={topic})
+    poses, bad, not_finite = [], [], 0
+    try:
+        for m in scan:
+            if m.schema != "mocapd.SmplPose":  # (its skeleton is on a topic of its own)
+                continue
+            try:
+                p = decode_pose(m.payload)
+            except UNDECODABLE as e:
+                bad.append(f"{m.topic} at {m.log_time_ns * 1e-9:.3f} s: {type(e).__name__}: {e}")
+                continue
+            if _finite(p):
+                poses.append(p)
+            else:  # a failed fit recorded with NaNs: no pose to send
+                not_finite += 1
+    except MocapError:  # (RecordingError: not MCAP, not there)
+        raise
+    except Exception as e:  # noqa: BLE001 - an unreadable file, named
+        raise MocapError(f"{path}: cannot read the recording: {e}") from e
+    if not poses:
+        try:
+            pose_topics = sorted(t for t in recording_topics(path) if t.startswith("/pose"))
+        except Exception:  # noqa: BLE001 - only for the message
+            pose_topics = []
+        has = (f"its pose topics: {', '.join(pose_topics)}" if pose_topics else
+               "it holds no poses (a take of `mocapd record`, frames only: replay it without --poses to fit them)")
+        what = f"{not_finite} pose(s) on {topic}, none finite" if not_finite else f"no pose on {topic}"
+        raise MocapError(f"{path}: {what} ({has})")
+    poses.sort(key=lambda p: p.timestamp_ns)
+    left = {"bad": bad, "not_finite": not_finite}
+    if not scan.report.complete:
+        left["incomplete"] = scan.report.error or "incomplete"
+    return poses, left
+
+
+def _body_gender(cfg: Config) -> str | None:
+    """The gender of the config's body model (an AMASS take's ``gender``), None when it
+    does not load or say."""
+    try:
+        from mocapd.fitting import load_body_model
+
+        return getattr(load_body_model(cfg.fitting.body), "gender", None)
+    except Exception as e:  # noqa: BLE001 - a file output still gets the poses
+        log.info("fitting.body %s does not load (%s): the AMASS take's gender is \"neutral\"", cfg.fitting.body, e)
+        return None
+
+
+def run_pose_replay(cfg: Config, path: str | Path, topic: str, *, realtime: bool = False,
+                    max_frames: int | None = None, components=None, stop: threading.Event | None = None):
+    """Play the poses on ``topic`` of the recording ``path`` to ``cfg``'s enabled outputs
+    (see the module docstring for the timing); returns a ReplayRun whose results hold the
+    poses played (no keypoints). ``stop`` set (a signal) ends it with what was played;
+    SIGUSR1 latches the e-stop as in every replay."""
+    from mocapd.daemon.pipeline import FrameResult, default_components
+    from mocapd.daemon.replay import ReplayRun, _EstopOnSigusr1
+
+    poses, left = recorded_poses(path, topic)
+    if max_frames is not None:
+        poses = poses[:max_frames]
+    for why in left["bad"][:5]:
+        log.warning("%s: a pose that does not decode is left out: %s", path, why)
+    if left["not_finite"]:
+        log.warning("%s: %d pose(s) on %s are not finite (failed fits): left out", path, left["not_finite"], topic)
+    if "incomplete" in left:
+        log.warning("%s: %s: its %d pose(s) before the cut are played", path, left["incomplete"], len(poses))
+    outputs = [o for o in cfg.outputs if o.enabled]
+    live = [o.kind for o in outputs if o.kind not in FILE_OUTPUT_KINDS]
+    paced = realtime or bool(live)
+    if live and not realtime:
+        log.info("replay --poses: at the recorded timing (live output(s) %s)", ", ".join(sorted(set(live))))
+    if not outputs:
+        log.warning("replay --poses: no output is enabled in the config: the poses go to --out-poses only")
+    comp = components or default_components()
+    sinks = list(comp.build_sinks(outputs, cfg.outputs_dir()))
+    gender = _body_gender(cfg) if any(hasattr(s, "body_gender") for s in sinks) else None
+    for s in sinks:
+        s.lossless = not paced  # the file sinks keep every pose (as replay --fast)
+        if hasattr(s, "body_gender"):
+            s.body_gender = gender
+    fanout = comp.make_fanout(sinks)
+    holder = SimpleNamespace(estop_latch=None)
+    usr1 = _EstopOnSigusr1(holder)
+    stop = stop if stop is not None else threading.Event()
+    played = []
+    t0 = time.perf_counter()
+    first_ns = poses[0].timestamp_ns
+    try:
+        fanout.start()
+        holder.estop_latch = getattr(fanout, "latch", None)
+        usr1.started()
+        for p in poses:
+            if paced:
+                wait = (p.timestamp_ns - first_ns) * 1e-9 - (time.perf_counter() - t0)
+                if wait > 0 and stop.wait(wait):
+                    break
+            if stop.is_set():
+                break
+            fanout.publish(p)
+            played.append(p)
+    except KeyboardInterrupt:
+        log.warning("interrupted: writing what was played")
+    finally:
+        try:
+            fanout.stop(timeout=max(2.0, cfg.daemon.shutdown_timeout_s))  # each eases to neutral, switches off
+        finally:
+            usr1()
+    wall = time.perf_counter() - t0
+    if usr1.tripped:
+        log.warning("SIGUSR1: e-stop latched: the outputs were off from then on")
+    losses = {}
+    for s in sinks:
+        lost = getattr(s, "data_lost", None)
+        if lost is not None and (why := lost()):
+            losses[s.name] = why
+    results = [FrameResult(p.seq, p.timestamp_ns, {}, None, p, p.tracking, {}, None) for p in played]
+    stats = {"sinks": {getattr(s, "name", type(s).__name__): dict(s.stats()) for s in sinks}}
+    span = (played[-1].timestamp_ns - first_ns) * 1e-9 if played else 0.0
+    extra = {"poses_topic": topic, "poses_in_recording": len(poses), "paced": paced, "recorded_span_s": span,
+             "gender": gender, "output_losses": losses, "left_out": left}
+    return ReplayRun(results, [], wall, stats, {}, None, extra)
+
+
+def summary_rows(run) -> list[tuple[str, str]]:
+    """The table ``mocapd replay --poses`` prints."""
+    ex = run.extra
+    n, total = run.frames, ex["poses_in_recording"]
+    rows = [("poses played", f"{n}" + (f" of {total} (stopped early)" if n < total else "")),
+            ("poses from", ex["poses_topic"])]
+    if ex["paced"]:
+        rows.append(("playback", f"at the recorded timing ({ex['recorded_span_s']:.2f} s of recording in "
+                                 f"{run.wall_s:.2f} s)"))
+    else:
+        rows.append(("playback", f"as fast as possible, every pose to the file outputs ({run.wall_s:.2f} s)"))
+    left = ex["left_out"]
+    if left["bad"] or left["not_finite"]:
+        rows.append(("left out", f"{len(left['bad'])} that do not decode, {left['not_finite']} not finite"))
+    if "incomplete" in left:
+        rows.append(("recording ended early", left["incomplete"]))
+    for name, st in run.stats.get("sinks", {}).items():
+        keys = [k for k in ("sent", "submitted", "drops", "errors", "clients") if k in st]
+        row = ", ".join(f"{k} {st[k]}" for k in keys) or "-"
+        if st.get("errors") and st.get("last_error"):
+            row += f"; last error: {st['last_error']}"
+        rows.append((f"sink {name}", row))
+    for name, why in ex.get("output_losses", {}).items():
+        rows.append((f"output {name} lost data", why))
+    return rows

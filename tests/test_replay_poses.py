@@ -1,0 +1,165 @@
+"""`mocapd replay REC.mcap --poses TOPIC`: a recording's poses (the refined ones of a
+`mocapd refine` job's <stem>.refined.mcap) sent to the outputs as recorded, at the
+recording's timing, through the replay's sinks and their safety rules."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from mocapd.daemon import cli
+from mocapd.daemon.config import load_config
+from mocapd.daemon.errors import MocapError
+
+N = 6
+DT_NS = 50_000_000  # 20 fps
+
+
+def _pose(body, k: int, bend: float):
+    from mocapd.fitting.types import BodyPose
+
+    aa = np.zeros((24, 3))
+    aa[18, 2] = bend  # the left elbow
+    tr = np.array([0.01 * k, 0.9, 0.0])
+    return BodyPose(1_000_000_000 + k * DT_NS, aa, np.zeros(10), tr, 1.0,
+                    body.joints(aa.reshape(72), None, tr[None])[0], body.keypoints(aa.reshape(72), None, tr[None])[0],
+                    seq=k + 1)
+
+
+@pytest.fixture(scope="module")
+def take(tmp_path_factory) -> Path:
+    """A refined take as `mocapd refine` writes it: realtime poses on /pose, other
+    (refined) poses on /pose_refined, one of the realtime ones a failed fit (NaN)."""
+    from mocapd.drivers.recording import McapRecorder
+    from mocapd.fitting.toy_body import make_toy_body
+
+    body = make_toy_body()
+    path = tmp_path_factory.mktemp("take") / "take.refined.mcap"
+    with McapRecorder(path) as rec:
+        for k in range(N):
+            p = _pose(body, k, 0.1)
+            if k == 2:
+                p = dataclasses.replace(p, pose_aa=np.full((24, 3), np.nan))
+            rec.write_pose(p)
+            rec.write_pose(_pose(body, k, 0.5 + 0.1 * k), topic="/pose_refined")
+    return path
+
+
+def _config(folder: Path, extra: str = "") -> Path:
+    p = folder / "avatar.toml"
+    p.write_text(f'[[outputs]]\nkind = "bvh"\npath = "refined.bvh"\n{extra}')
+    return p
+
+
+def test_replay_poses_sends_the_refined_poses_to_the_outputs_and_the_pose_file(tmp_path, take, capsys):
+    cfg = _config(tmp_path)
+    out = tmp_path / "played.npz"
+    assert cli.main(["replay", str(take), "--poses", "/pose_refined", "-c", str(cfg), "--out-poses", str(out)]) == 0
+    z = np.load(out)
+    assert z["poses"].shape == (N, 72)
+    np.testing.assert_allclose(z["poses"][:, 18 * 3 + 2], 0.5 + 0.1 * np.arange(N))  # the refined, not /pose's 0.1
+    np.testing.assert_array_equal(z["timestamps_ns"], 1_000_000_000 + np.arange(N) * DT_NS)
+    np.testing.assert_allclose(z["trans"][:, 0], 0.01 * np.arange(N))
+    assert float(z["mocap_framerate"]) == 20.0
+    bvh = (tmp_path / "refined.bvh").read_text()
+    assert int(re.search(r"Frames:\s*(\d+)", bvh).group(1)) == N
+    printed = capsys.readouterr().out
+    assert re.search(rf"poses played\s+{N}\n", printed) and "/pose_refined" in printed, printed
+
+
+def test_replay_poses_leaves_out_a_failed_fit_and_says_so(tmp_path, take, caplog):
+    out = tmp_path / "played.npz"
+    assert cli.main(["replay", str(take), "--poses", "pose", "-c", str(_config(tmp_path)),
+                     "--out-poses", str(out)]) == 0
+    assert np.load(out)["poses"].shape == (N - 1, 72)
+    assert "1 pose(s) on /pose are not finite" in caplog.text
+
+
+def test_replay_poses_without_poses_on_the_topic_names_the_topics_it_has(tmp_path, take, capsys):
+    rc = cli.main(["replay", str(take), "--poses", "/pose_refind", "-c", str(_config(tmp_path)),
+                   "--out-poses", str(tmp_path / "p.npz")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "no pose on /pose_refind" in err and "/pose_refined" in err, err
+    assert not (tmp_path / "p.npz").exists()
+
+
+def test_replay_poses_refuses_what_it_does_not_do(tmp_path, take, capsys):
+    video = tmp_path / "cam01.mp4"
+    video.write_bytes(b"\x00" * 16)
+    for extra, says in ((["--out-recording", str(tmp_path / "r.mcap")], "--out-recording: not with --poses"),
+                        ([], "is not an MCAP recording")):
+        src = str(video) if not extra else str(take)
+        rc = cli.main(["replay", src, "--poses", "/pose_refined", "--no-outputs", "--out-poses",
+                       str(tmp_path / "p.npz"), *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and says in err, err
+
+
+class _ListSink:
+    def __init__(self, name):
+        self.name, self.got, self.lossless = name, [], False
+
+    def start(self):
+        pass
+
+    def submit(self, pose):
+        self.got.append((time.perf_counter(), pose))
+
+    def stop(self, timeout=2.0):
+        pass
+
+    def stats(self):
+        return {"sent": len(self.got)}
+
+
+def _components(sinks):
+    from tests.daemon_fakes import FakeFanout
+
+    return SimpleNamespace(build_sinks=lambda outs, d: sinks, make_fanout=FakeFanout)
+
+
+def test_a_live_output_gets_the_poses_at_the_recorded_timing(tmp_path, take):
+    """A VMC avatar (a live output) sees the take at its speed, not all at once (as fast as
+    possible it would see only the last poses); file outputs alone are not paced."""
+    from mocapd.daemon.replay_poses import run_pose_replay
+
+    live = load_config(_config(tmp_path, '[[outputs]]\nkind = "vmc"\n'))
+    sink = _ListSink("vmc")
+    run = run_pose_replay(live, take, "/pose_refined", components=_components([sink]))
+    t = np.array([a for a, _ in sink.got])
+    assert len(t) == N and run.extra["paced"]
+    np.testing.assert_allclose(np.diff(t), DT_NS * 1e-9, atol=0.02)
+    files_only = load_config(_config(tmp_path))
+    sink = _ListSink("bvh")
+    run = run_pose_replay(files_only, take, "/pose_refined", components=_components([sink]))
+    assert not run.extra["paced"] and sink.lossless and len(sink.got) == N
+    assert sink.got[-1][0] - sink.got[0][0] < 0.1
+
+
+def test_a_stop_ends_the_playback_with_what_was_played(tmp_path, take):
+    import threading
+
+    from mocapd.daemon.replay_poses import run_pose_replay
+
+    cfg = load_config(_config(tmp_path, '[[outputs]]\nkind = "vmc"\n'))
+    stop = threading.Event()
+    sink = _ListSink("vmc")
+    timer = threading.Timer(DT_NS * 2.5e-9, stop.set)
+    timer.start()
+    run = run_pose_replay(cfg, take, "/pose_refined", components=_components([sink]), stop=stop)
+    assert 2 <= run.frames <= 4 and len(sink.got) == run.frames
+
+
+def test_recorded_poses_of_a_file_that_is_no_recording(tmp_path):
+    from mocapd.daemon.replay_poses import recorded_poses
+
+    f = tmp_path / "x.mcap"
+    f.write_bytes(b"nope")
+    with pytest.raises(MocapError, match="not an MCAP file"):
+        recorded_poses(f, "/pose")
