@@ -164,4 +164,9 @@ def main(args) -> int:
               "the same command resumes it", file=sys.stderr)
         return 130
     print(json.dumps(res, indent=2))
+    if res.get("input_kept"):  # (also in result.json; said where it is seen)
+        print(f"mocapd refine: {res['input_kept']}", file=sys.stderr)
+    if "mcap" in res.get("files", {}):
+        print(f"mocapd refine: to send the refined poses to the config's outputs: mocapd replay "
+              f"{res['files']['mcap']} --poses /pose_refined -c CONFIG --out-poses POSES.npz", file=sys.stderr)
     return 0

@@ -350,8 +350,10 @@ def status_lines(queue_dir: str | Path) -> list[str]:
     if isinstance(r, dict):
         photo = (f", photometric L1 {_num(r.get('photo_first'), '.4f')} -> {_num(r.get('photo_final'), '.4f')}"
                  if r.get("photo_first") is not None else "")  # (a status of an older worker has none)
+        kept = ("; the refined poses explained the images worse: its input poses were written"
+                if r.get("poses_written") == "input" else "")
         lines.append(f"refine: last {r.get('job')}: PSNR {_num(r.get('psnr_box_db'), '.1f')} dB, "
-                     f"pose change {_num(r.get('mean_joint_mm'), '.1f')} mm{photo}")
+                     f"pose change {_num(r.get('mean_joint_mm'), '.1f')} mm{photo}{kept}")
     if st.get("state") == "waiting" and alive is not False and st.get("waiting"):
         why = str(st["waiting"])  # ("refine job …: …" or "refine queue …: …")
         lines.append(f"{why if why.startswith('refine') else 'refine: ' + why}; trying again every "
@@ -562,7 +564,8 @@ class RefineWorker:
         self.queue.write_status(state="idle", job=None, last_result={
             "job": job.id, "psnr_box_db": rep.get("psnr_box_db"),
             "mean_joint_mm": rep.get("pose_change", {}).get("mean_joint_mm"), "photo_first": rep.get("photo_first"),
-            "photo_final": rep.get("photo_final"), "files": res.get("files")})
+            "photo_final": rep.get("photo_final"), "files": res.get("files"),
+            "poses_written": res.get("poses_written")})
         log.info("refined %s: %s", job.id, res.get("files"))
         return done
 

@@ -321,6 +321,22 @@ def refined_poses(scene: RefineScene, refined: dict, body=None) -> list:
     return out
 
 
+def refined_or_input(rep: dict) -> str | None:
+    """Why the job writes the input poses instead of the refined ones (None: it writes the
+    refined ones): its poses moved, and the model as trained explains the images worse at
+    the refined poses than at the input ones (``report["photo_check"]``, the same rays)."""
+    chk = rep.get("photo_check") or {}
+    moved = rep.get("pose_active_from") is not None and rep["pose_active_from"] < rep.get("iters", 0)
+    a, b = chk.get("input_poses"), chk.get("refined_poses")
+    if not moved or a is None or b is None or not b > a:
+        return None
+    moved_mm = (rep.get("pose_change") or {}).get("mean_joint_mm", float("nan"))
+    return (f"the refined poses explain the images worse than the input poses (photometric L1 {b:.4f} "
+            f"against {a:.4f} on the same {chk.get('rays')} rays, the model as trained): the input poses are "
+            f"written as the job's result, unchanged (the refinement had moved the joints {moved_mm:.1f} mm "
+            "on average; more iterations, --iters, let the model and the poses settle)")
+
+
 def output_stem(path) -> str:
     """The name a job's outputs take from its input: the file name without its extension
     ("day1.a.mcap" -> "day1.a"; not everything before the first dot, which would give
@@ -616,7 +632,12 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
     if not rep.get("iters"):
         return {"finished": False, "step": rep.get("step")}
     stem = output_stem(input_path)
-    poses = refined_poses(scene, trainer.refined(), body)
+    refined, kept = trainer.refined(), refined_or_input(rep)
+    if kept is not None:  # a refinement that made the poses worse is not handed on as one
+        log.warning("%s: %s", input_path, kept)
+        refined = {**refined, "pose_aa": np.asarray(scene.pose_aa, np.float64),
+                   "trans": np.asarray(scene.trans, np.float64), "joints": refined["joints_init"]}
+    poses = refined_poses(scene, refined, body)
     meta = {"source": str(input_path.resolve()), "refined_topic": REFINED_TOPIC,
             "pose_topic": scene.meta.get("pose_topic", "/pose"), "refined_unix_ns": time.time_ns(),
             "cameras": ",".join(c.name for c in scene.cameras), "frames": scene.n_frames,
@@ -625,13 +646,16 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
             # what it did (report.json's, for a copy read without its job folder)
             "pose_active_from": rep.get("pose_active_from"), "photo_first": rep.get("photo_first"),
             "photo_final": rep.get("photo_final"), "psnr_box_db": rep.get("psnr_box_db"),
+            "poses_written": "input" if kept else "refined",
+            **{f"photo_check_{k}": v for k, v in (rep.get("photo_check") or {}).items()},
             **{k: rep.get("pose_change", {}).get(k) for k in ("mean_joint_mm", "max_joint_mm", "mean_rotation_deg",
                                                              "mean_trans_mm")}}
     if scene.meta.get("truncated"):  # what the job was refined on: the poses before the cut
         meta["truncated"] = scene.meta["truncated"]
     files = write_outputs(out, stem, poses, input_path, scene.fps, meta)
     result = {"finished": True, "input": str(input_path), "report": {k: v for k, v in rep.items() if k != "settings"},
-              "files": files, "frames": scene.n_frames, "cameras": [c.name for c in scene.cameras],
+              "files": files, "poses_written": "input" if kept else "refined",
+              **({"input_kept": kept} if kept else {}), "frames": scene.n_frames, "cameras": [c.name for c in scene.cameras],
               "device": str(dev), **({"truncated": meta["truncated"]} if "truncated" in meta else {})}
     tmp = out / "result.json.tmp"
     tmp.write_text(json.dumps(result, indent=2))

@@ -596,6 +596,41 @@ class ANeRFTrainer:
             n += img.size
         return psnr(se / max(n, 1))
 
+    @torch.no_grad()
+    def photometric_check(self, n_rays: int = 4096) -> dict:
+        """The photometric L1 of the model as trained, rendered at the input (realtime) poses
+        and at the refined ones, on the same ``n_rays`` person rays (a fixed draw, no sample
+        jitter or density noise): whether the pose steps made the images better explained
+        than the poses the job was given. {"input_poses", "refined_poses", "rays"}."""
+        s = self.s
+        C = self.scene.n_cameras
+        H, W = self.scene.hw
+        g = torch.Generator(device=self.dev)
+        g.manual_seed(s.seed + 7919)  # (not the training generator: the check changes no later step)
+        n = min(int(n_rays), self.pix.numel())
+        flat = self.pix[torch.randperm(self.pix.numel(), generator=g, device=self.dev)[:n]]
+        x, y = flat % W, (flat // W) % H
+        c, f = (flat // (W * H)) % C, flat // (W * H * C)
+        target = self.images[f, c, y, x].float() / 255.0
+        bg = self.bg[c, y, x].float() / 255.0
+        o, d = self.origins[c], self.dirs[c, y, x]
+        code = self.codes(f * C + c) if s.code_size > 0 else None
+        tau = tau_schedule(self.step, s.tau_start, s.tau_max, s.tau_decade_steps)
+        out = {}
+        for key, (r6, tr) in (("input_poses", (self.rot6d_init, self.trans_init)),
+                              ("refined_poses", (self.rot6d, self.trans))):
+            Rg, J = self._fk(r6, tr)
+            cyl = self._cylinder(J)
+            err = 0.0
+            for i in range(0, n, s.chunk):
+                sl = slice(i, i + s.chunk)
+                col_c, col_f, _ = self._render_rays(o[sl], d[sl], f[sl], bg[sl], J, Rg, cyl,
+                                                    None if code is None else code[sl], tau, train=False)
+                err += float(((col_f if col_f is not None else col_c) - target[sl]).abs().sum())
+            out[key] = err / max(1, 3 * n)
+        out["rays"] = n
+        return out
+
     def refined(self) -> dict[str, np.ndarray]:
         """Refined poses; betas and scale are each frame's own, unchanged."""
         with torch.no_grad():
@@ -627,6 +662,8 @@ class ANeRFTrainer:
             "psnr_train_final_db": float(last[:, 3].mean()) if len(hist) else math.nan,
             "psnr_box_db": self.eval_psnr(),
             "pose_active_from": self.pose_active_from,
+            # the model as trained at the input poses and at the refined ones (same rays)
+            "photo_check": self.photometric_check(),
             "pose_change": {
                 "mean_joint_mm": float(dj.mean()), "max_joint_mm": float(dj.max()),
                 "mean_rotation_deg": float(np.degrees(np.arccos(cosang)).mean()),

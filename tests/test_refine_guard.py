@@ -1,0 +1,117 @@
+"""A refine job that made the poses worse is not handed on as a refinement: the model as
+trained is rendered at the input poses and at the refined ones on the same rays
+(``report["photo_check"]``); when the refined ones explain the images worse, the job
+writes the input poses and says so (result.json, the log, the worker's status)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
+
+sys.path.insert(0, str(Path(__file__).parent))
+from refine_helpers import TINY, refine_cfg, toy_scene_file  # noqa: E402
+
+pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
+
+
+@pytest.fixture(scope="module")
+def scene_file(tmp_path_factory):
+    return toy_scene_file(tmp_path_factory.mktemp("scene"), n_frames=3, n_cameras=2, size_wh=(16, 16))
+
+
+def _amass(res) -> dict:
+    return dict(np.load(res["files"]["amass"]))
+
+
+def test_the_check_renders_both_pose_sets_on_the_same_rays(tmp_path, scene_file):
+    """Unmoved poses: the same L1 twice; moved: another (and the call is repeatable and
+    leaves training where it was)."""
+    import torch
+
+    from mocapd.fitting.anerf.scene import RefineScene
+    from mocapd.fitting.anerf.trainer import ANeRFTrainer, settings_from_config
+
+    s, _ = settings_from_config(refine_cfg(tmp_path), **{k: v for k, v in TINY.items()})
+    tr = ANeRFTrainer(RefineScene.load(scene_file), s, tmp_path / "t")
+    tr.train(show_progress=False, stop_at=2)
+    a = tr.photometric_check(n_rays=64)
+    assert a["rays"] == 64 and a["input_poses"] == a["refined_poses"] and 0 < a["input_poses"] < 1
+    gen = tr.gen.get_state().clone()
+    with torch.no_grad():
+        tr.trans += 0.2
+    b = tr.photometric_check(n_rays=64)
+    assert b == tr.photometric_check(n_rays=64)
+    assert b["input_poses"] == a["input_poses"] and b["refined_poses"] != a["refined_poses"]
+    assert torch.equal(tr.gen.get_state(), gen)
+
+
+def test_refined_or_input_decides_on_the_check_of_poses_that_moved():
+    from mocapd.fitting.anerf.job import refined_or_input
+
+    rep = {"iters": 10, "pose_active_from": 5, "pose_change": {"mean_joint_mm": 14.6},
+           "photo_check": {"input_poses": 0.0664, "refined_poses": 0.0667, "rays": 4096}}
+    why = refined_or_input(rep)
+    assert "0.0667 against 0.0664 on the same 4096 rays" in why and "14.6 mm" in why
+    assert refined_or_input({**rep, "photo_check": {"input_poses": 0.0667, "refined_poses": 0.0664}}) is None
+    assert refined_or_input({**rep, "pose_active_from": None}) is None  # never released: nothing moved
+    assert refined_or_input({**rep, "pose_active_from": 10}) is None
+    assert refined_or_input({k: v for k, v in rep.items() if k != "photo_check"}) is None  # an older report
+
+
+def test_a_job_whose_refined_poses_render_worse_writes_its_input_poses(tmp_path, scene_file, monkeypatch, caplog):
+    from mocapd.fitting.anerf import trainer as T
+    from mocapd.fitting.anerf.job import run_job
+    from mocapd.fitting.anerf.scene import RefineScene
+
+    over = {**TINY, "pose_step_every": 1}
+    good = run_job(scene_file, tmp_path / "a", refine_cfg(tmp_path), overrides=over, show_progress=False)
+    chk = good["report"]["photo_check"]
+    assert good["poses_written"] == ("input" if chk["refined_poses"] > chk["input_poses"] else "refined")
+    assert good["report"]["pose_change"]["mean_trans_mm"] > 0  # (the poses did move)
+    moved = _amass(good)
+
+    real = T.ANeRFTrainer.photometric_check
+
+    def worse(self, n_rays=4096):
+        r = real(self, n_rays)
+        return {**r, "refined_poses": r["input_poses"] + 0.01}
+
+    monkeypatch.setattr(T.ANeRFTrainer, "photometric_check", worse)
+    res = run_job(scene_file, tmp_path / "b", refine_cfg(tmp_path), overrides=over, show_progress=False)
+    assert res["poses_written"] == "input" and "explain the images worse" in res["input_kept"]
+    assert "explain the images worse" in caplog.text
+    assert json.loads((tmp_path / "b" / "result.json").read_text())["poses_written"] == "input"
+    sc = RefineScene.load(scene_file)
+    z = _amass(res)
+    np.testing.assert_allclose(z["poses"], sc.pose_aa.reshape(sc.n_frames, 72), atol=1e-9)
+    np.testing.assert_allclose(z["trans"], sc.trans, atol=1e-9)
+    assert not np.allclose(moved["trans"], sc.trans, atol=1e-6)  # what it would have written
+
+
+def test_the_worker_status_says_the_input_poses_were_written(tmp_path, scene_file, monkeypatch):
+    from mocapd.daemon.refine_queue import LocalBackend, RefineQueue, RefineWorker, status_lines
+    from mocapd.fitting.anerf import trainer as T
+
+    real = T.ANeRFTrainer.photometric_check
+    monkeypatch.setattr(T.ANeRFTrainer, "photometric_check",
+                        lambda self, n_rays=4096: {**(r := real(self, n_rays)), "refined_poses": r["input_poses"] + 1})
+    cfg = refine_cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    q.submit(scene_file)
+
+    class Tiny(LocalBackend):
+        def run(self, job, out_dir, progress, should_stop=None):
+            from mocapd.fitting.anerf.job import run_job
+
+            return run_job(job.input, out_dir, self.cfg, progress=progress, show_progress=False,
+                           overrides={**TINY, "pose_step_every": 1}, should_stop=should_stop)
+
+    RefineWorker(cfg, q, backend=Tiny(cfg)).run(once=True)
+    line = next(x for x in status_lines(cfg.queue_dir) if x.startswith("refine: last "))
+    assert "its input poses were written" in line, line
