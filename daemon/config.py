@@ -528,6 +528,7 @@ class RefineConfig(Section):
     ray_freqs: int = Field(4, ge=0, description="positional-encoding frequencies of the ray direction")
     code_size: int = Field(16, ge=0, description="per-image appearance code size")
     pose_eps: float = Field(0.01, ge=0, description="tolerance of the pose regulariser")
+    pose_reg_per: Literal["joint", "frame"] = Field("joint", description='the tolerance applies per joint ("joint": each joint\'s 6D change up to pose_eps is free) or per frame ("frame": the whole pose\'s change shares one pose_eps, as the paper\'s Eq. 2 writes it)')
     w_pose_reg: float = Field(2.0, ge=0, description="weight of the pose regulariser")
     w_smooth: float = Field(0.05, ge=0, description="weight of the acceleration prior")
     w_anchor: float | None = Field(None, ge=0, description="weight pinning the change all frames share (per joint, and the root translation) to the realtime estimate: not in A-NeRF; the photometric term cannot see it (unset = preset's)")

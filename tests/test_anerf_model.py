@@ -29,6 +29,27 @@ from mocapd.fitting.types import SMPL_PARENTS  # noqa: E402
 pytestmark = pytest.mark.torch
 
 
+def test_pose_regulariser_per_frame_is_the_papers_one_tolerance_for_the_whole_pose():
+    """Eq. 2: d(θ_k − θ̂_k) = max(‖θ_k − θ̂_k‖² − ε, 0) per frame. Frame 0: two joints
+    change by 0.1 (0.01 each, 0.02 together); frame 1: one joint by 0.2 (0.04)."""
+    r0 = torch.zeros(2, 24, 6, dtype=torch.float64)
+    r = r0.clone()
+    r[0, 5, 0] = r[0, 7, 3] = 0.1
+    r[1, 3, 2] = 0.2
+    r[1, 0, 0] = 3.0  # the root: excluded in both forms
+    # per frame: frame 0 0.02 - 0.01 = 0.01, frame 1 0.04 - 0.01 = 0.03; mean 0.02
+    assert float(pose_regulariser(r, r0, 0.01, per="frame")) == pytest.approx(0.02, abs=1e-12)
+    # per joint: frame 0 each 0.01 - 0.01 = 0 (free), frame 1 0.03; mean 0.015
+    assert float(pose_regulariser(r, r0, 0.01, per="joint")) == pytest.approx(0.015, abs=1e-12)
+    assert float(pose_regulariser(r, r0, 0.01)) == pytest.approx(0.015, abs=1e-12)  # the default
+    x = r.clone().requires_grad_(True)  # the gradient: 2 Δ / T on every joint of a frame over ε
+    pose_regulariser(x, r0, 0.01, per="frame").backward()
+    g = torch.zeros_like(r)
+    g[0, 5, 0] = g[0, 7, 3] = 0.1
+    g[1, 3, 2] = 0.2
+    assert torch.allclose(x.grad, g, atol=1e-12)
+
+
 def test_encoding_sizes_follow_the_reference():
     enc = SkeletonEncoder()  # 24 joints, 7 distance and 4 ray frequencies
     assert enc.d_point == 24 * 15 + 72 == 432
@@ -178,6 +199,8 @@ def test_losses():
     assert abs(float(pose_regulariser(r, r0, 0.01)) - 0.03) < 1e-6
     r[:, 0, 0] = 5.0  # root excluded
     assert abs(float(pose_regulariser(r, r0, 0.01)) - 0.03) < 1e-6
+    with pytest.raises(ValueError, match="per='pose'"):
+        pose_regulariser(r, r0, 0.01, per="pose")
     lin = torch.arange(6.0)[:, None] * torch.ones(6, 3)
     assert float(acceleration_prior(lin)) == 0.0
     x = lin.clone().requires_grad_(True)

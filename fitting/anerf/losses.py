@@ -10,12 +10,22 @@ def photometric_l1(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return (pred - target).abs().mean()
 
 
-def pose_regulariser(rot6d: torch.Tensor, rot6d_init: torch.Tensor, eps: float = 0.01) -> torch.Tensor:
-    """d(θ − θ̂) = Σ_joints max(‖Δ6D‖² − ε, 0), root rotation excluded, mean over frames.
+def pose_regulariser(rot6d: torch.Tensor, rot6d_init: torch.Tensor, eps: float = 0.01,
+                     per: str = "joint") -> torch.Tensor:
+    """The pose regulariser d(θ − θ̂), root rotation excluded, mean over frames.
+
+    ``per="joint"``: Σ_joints max(‖Δ6D_j‖² − ε, 0), each joint's change up to ε free.
+    ``per="frame"``: max(‖Δ6D‖² − ε, 0) of the frame's whole pose vector (all joints'
+    changes together), as the paper's Eq. 2 writes it (d(x) = min(‖x‖²₂ − ε, 0), x = θ_k − θ̂_k,
+    read as the hinge): a frame's changes share one ε.
 
     rot6d, rot6d_init: (T, J, 6). Changes up to ε (squared 6D distance) are free:
     the realtime estimate is trusted only that far."""
-    d2 = ((rot6d[:, 1:] - rot6d_init[:, 1:]) ** 2).sum(-1)
+    d2 = ((rot6d[:, 1:] - rot6d_init[:, 1:]) ** 2).sum(-1)  # (T, J-1)
+    if per == "frame":
+        return torch.clamp(d2.sum(-1) - eps, min=0.0).mean()
+    if per != "joint":
+        raise ValueError(f"pose_regulariser: per={per!r} (\"joint\" or \"frame\")")
     return torch.clamp(d2 - eps, min=0.0).sum(-1).mean()
 
 

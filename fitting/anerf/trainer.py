@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -88,6 +89,7 @@ class TrainSettings:
     w_mask: float = 0.0
     w_photo: float = 1.0
     pose_eps: float = 0.01
+    pose_reg_per: Literal["joint", "frame"] = "joint"  # ε per joint, or per frame (the paper's Eq. 2)
     w_pose_reg: float = 2.0
     w_smooth: float = 0.05
     w_anchor: float = 0.0
@@ -331,7 +333,7 @@ class ANeRFTrainer:
         reg = torch.zeros((), device=self.dev)
         smooth = torch.zeros((), device=self.dev)
         if active:
-            reg = pose_regulariser(self.rot6d, self.rot6d_init, s.pose_eps)
+            reg = pose_regulariser(self.rot6d, self.rot6d_init, s.pose_eps, s.pose_reg_per)
             smooth = acceleration_prior(self.rot6d) + acceleration_prior(J)
             loss = loss + s.w_pose_reg * reg + s.w_smooth * smooth
             if s.w_anchor > 0:
@@ -443,7 +445,7 @@ class ANeRFTrainer:
         if not isinstance(st, dict) or st.get("kind") != "mocapd.anerf.checkpoint/1":
             self._set_aside("not a mocapd A-NeRF checkpoint")
             return False
-        if st.get("settings") != asdict(self.s):
+        if not _same_settings(st.get("settings"), asdict(self.s)):
             log.warning("checkpoint %s was made with other settings; starting afresh", self.ckpt_path)
             return False
         key = st.get("scene")
@@ -678,6 +680,16 @@ class ANeRFTrainer:
         tmp.write_text(json.dumps(rep, indent=2))
         os.replace(tmp, self.out / "report.json")
         return rep
+
+
+def _same_settings(saved, now: dict) -> bool:
+    """A checkpoint's settings are this run's: equal, where a setting the checkpoint does not
+    name (it was made before that setting existed) counts as its default (a job in flight
+    over an upgrade resumes instead of starting afresh)."""
+    if not isinstance(saved, dict) or not set(saved) <= set(now):
+        return False
+    default = {f.name: f.default for f in fields(TrainSettings)}
+    return all(saved.get(k, default[k]) == v for k, v in now.items())
 
 
 def with_overrides(s: TrainSettings, **kw) -> TrainSettings:
