@@ -761,6 +761,8 @@ def main(args) -> int:
     if getattr(args, "poses", None):  # (a caller's own Namespace may not have --poses)
         return _main_poses(args, base)
     names = args.names.split(",") if args.names else None
+    if len(args.inputs) == 1 and (note := refined_poses_note(Path(args.inputs[0]).expanduser())):
+        log.warning("%s", note)
     cfg = replay_config(args.inputs, base, realtime=args.realtime, names=names, outputs=not args.no_outputs)
     _check_not_a_file_output(cfg, {"--out-poses": args.out_poses, "--out-recording": args.out_recording})
     calib = None
@@ -799,6 +801,27 @@ def main(args) -> int:
               file=sys.stderr)
         return 1
     return 0
+
+
+def refined_poses_note(path: Path) -> str | None:
+    """What a replay of ``path`` without ``--poses`` should say when it holds refined poses
+    (``mocapd refine``'s ``/pose_refined``): they are not played, the frames are fitted
+    again; None for any other input (a video, a recording without them, an unreadable file)."""
+    from mocapd.fitting.anerf.job import REFINED_TOPIC
+
+    if path.suffix.lower() != ".mcap" or not path.is_file():
+        return None
+    try:
+        from mocapd.drivers.recording import recording_topics
+
+        topics = recording_topics(path)
+    except Exception:  # noqa: BLE001 - only a note: the replay names what is wrong with the file
+        return None
+    if REFINED_TOPIC not in topics:
+        return None
+    return (f"{path} holds refined poses on {REFINED_TOPIC}: this replay fits its frames again and "
+            f"does not play them; `mocapd replay {path} --poses {REFINED_TOPIC} -c CONFIG --out-poses "
+            "POSES.npz` sends the refined poses to the outputs")
 
 
 def _main_poses(args, base: Config | None) -> int:

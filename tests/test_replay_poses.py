@@ -163,3 +163,21 @@ def test_recorded_poses_of_a_file_that_is_no_recording(tmp_path):
     f.write_bytes(b"nope")
     with pytest.raises(MocapError, match="not an MCAP file"):
         recorded_poses(f, "/pose")
+
+
+def test_replaying_a_refined_take_without_poses_says_its_refined_poses_are_not_played(tmp_path, take, caplog):
+    """`mocapd replay take.refined.mcap` fits its frames again: the refined poses it holds
+    go nowhere, which the replay says (naming --poses) before it starts."""
+    from mocapd.daemon.replay import refined_poses_note
+
+    note = refined_poses_note(take)
+    assert "/pose_refined" in note and "--poses /pose_refined" in note
+    plain = tmp_path / "plain.mcap"
+    from mocapd.drivers.recording import McapRecorder
+
+    with McapRecorder(plain):
+        pass
+    assert refined_poses_note(plain) is None
+    # the replay itself logs it (it fails later: this take has no camera frames)
+    rc = cli.main(["replay", str(take), "--no-outputs", "--out-poses", str(tmp_path / "p.npz")])
+    assert rc == 2 and "--poses /pose_refined" in caplog.text
