@@ -167,7 +167,9 @@ def summary_rows(run) -> list[tuple[str, str]]:
     n, total = run.frames, ex["poses_in_recording"]
     rows = [("poses played", f"{n}" + (f" of {total} (stopped early)" if n < total else "")),
             ("poses from", ex["poses_topic"])]
-    if ex["paced"]:
+    if not run.stats.get("sinks"):
+        rows.append(("playback", "no output is enabled: the poses went to --out-poses only"))
+    elif ex["paced"]:
         rows.append(("playback", f"at the recorded timing ({ex['recorded_span_s']:.2f} s of recording in "
                                  f"{run.wall_s:.2f} s)"))
     else:

@@ -99,6 +99,9 @@ def test_replay_poses_refuses_what_it_does_not_do(tmp_path, take, capsys):
                        str(tmp_path / "p.npz"), *extra])
         err = capsys.readouterr().err
         assert rc == 2 and says in err, err
+    assert cli.main(["replay", str(take), "--poses", "/pose_refined", "--no-outputs", "--out-poses",
+                     str(tmp_path / "p.npz")]) == 0
+    assert "no output is enabled: the poses went to --out-poses only" in capsys.readouterr().out
 
 
 class _ListSink:
