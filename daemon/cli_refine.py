@@ -96,6 +96,23 @@ def _require_torch() -> None:
                          "`mocapd refine submit` and `status` work without it") from e
 
 
+def _done_note(q, job) -> str:
+    """A done job's line in ``refine status``: the file its poses went to (the refined MCAP,
+    which ``mocapd replay --poses /pose_refined`` plays, else the AMASS npz), and whether
+    those are its input poses (the refined ones explained the images worse)."""
+    try:
+        res = q.result(job.id) or {}
+    except (OSError, ValueError):  # (a damaged job file: its line says what it can)
+        return ""
+    files = res.get("files") or {}
+    f = files.get("mcap") or files.get("amass")
+    if not f:
+        return ""
+    kept = ": its input poses (the refined ones explained the images worse)" \
+        if res.get("poses_written") == "input" else ""
+    return f"\n           poses: {f}{kept}"
+
+
 def main(args) -> int:
     from mocapd.daemon.refine_queue import (
         RefineQueue,
@@ -119,7 +136,8 @@ def main(args) -> int:
             state = job_state(st, j)
             note = ("" if state == j.state else "\n           the worker is waiting for room and will resume it"
                     if waits_for_room(st) else "\n           resumes when a worker starts")
-            print(f"  {state:<8} {j.id}  {j.input}" + (f"\n           {j.error}" if j.error else "") + note)
+            print(f"  {state:<8} {j.id}  {j.input}" + (f"\n           {j.error}" if j.error else "") + note
+                  + (_done_note(q, j) if j.state == "done" else ""))
         return 0
     if args.target == "submit":
         if not args.recording:

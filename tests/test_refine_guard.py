@@ -115,3 +115,35 @@ def test_the_worker_status_says_the_input_poses_were_written(tmp_path, scene_fil
     RefineWorker(cfg, q, backend=Tiny(cfg)).run(once=True)
     line = next(x for x in status_lines(cfg.queue_dir) if x.startswith("refine: last "))
     assert "its input poses were written" in line, line
+
+
+def test_refine_status_names_a_done_jobs_refined_file_and_which_poses_it_holds(tmp_path, scene_file, monkeypatch,
+                                                                               capsys):
+    """`mocapd refine status` lists a done job with the file its poses went to (what a user
+    replays or imports next) and says when those are its input poses."""
+    from mocapd.daemon import cli
+    from mocapd.daemon.refine_queue import LocalBackend, RefineQueue, RefineWorker
+    from mocapd.fitting.anerf import trainer as T
+
+    real = T.ANeRFTrainer.photometric_check
+    monkeypatch.setattr(T.ANeRFTrainer, "photometric_check",
+                        lambda self, n_rays=4096: {**(r := real(self, n_rays)), "refined_poses": r["input_poses"] + 1})
+    conf = tmp_path / "mocapd.toml"
+    conf.write_text('[refine]\nqueue_dir = "q"\npreset = "cpu"\ndevice = "cpu"\nnice = 0\n')
+    cfg = refine_cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file)
+
+    class Tiny(LocalBackend):
+        def run(self, job, out_dir, progress, should_stop=None):
+            from mocapd.fitting.anerf.job import run_job
+
+            return run_job(job.input, out_dir, self.cfg, progress=progress, show_progress=False,
+                           overrides={**TINY, "pose_step_every": 1}, should_stop=should_stop)
+
+    RefineWorker(cfg, q, backend=Tiny(cfg)).run(once=True)
+    assert cli.main(["refine", "status", "-c", str(conf)]) == 0
+    out = capsys.readouterr().out
+    amass = q.result(job.id)["files"]["amass"]
+    assert f"done     {job.id}" in out and f"poses: {amass}" in out, out
+    assert f"poses: {amass}: its input poses (the refined ones explained the images worse)" in out, out
