@@ -273,3 +273,20 @@ def test_a_job_whose_poses_never_move_says_so(tmp_path, scene_file, caplog):
     with caplog.at_level(logging.WARNING):  # released: no such warning
         run_job(scene_file, tmp_path / "job2", refine_cfg(tmp_path), overrides=TINY, show_progress=False)
     assert not [r for r in caplog.records if "pose_start" in r.getMessage()]
+
+
+def test_the_refined_amass_take_is_of_the_refine_bodys_gender(tmp_path, toy_body):
+    """A female SMPL body (refine.body) refines a take: its AMASS npz says "female", as the
+    realtime path's AMASS output of the same body does (it said "neutral": an importer would
+    put the take on the wrong body)."""
+    import copy
+
+    from test_refine_qa_inputs import make_recording
+
+    from mocapd.fitting.anerf.job import run_job
+
+    body = copy.copy(toy_body)
+    body.gender = "female"
+    rec = make_recording(tmp_path / "take.mcap", body)
+    res = run_job(rec, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=body, show_progress=False)
+    assert str(np.load(res["files"]["amass"])["gender"]) == "female"
