@@ -335,7 +335,7 @@ def test_worker_status_and_the_done_record(tmp_path):
     st = q.read_status()
     assert st["state"] == "stopped" and st["counts"] == {"pending": 0, "running": 0, "done": 1, "failed": 0}
     assert st["last_result"] == {"job": jid, "psnr_box_db": 25.0, "mean_joint_mm": 7.5, "photo_first": None,
-                                 "photo_final": None, "files": {"bvh": "x.bvh"}}
+                                 "photo_final": None, "files": {"bvh": "x.bvh"}, "poses_written": None}
     assert q.result(jid) == res
 
 
