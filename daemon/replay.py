@@ -1,4 +1,6 @@
 """``mocapd replay``: videos (one per camera) or an MCAP recording through the pipeline.
+(``--poses TOPIC``: a recording's poses as recorded to the outputs, no pipeline:
+:mod:`mocapd.daemon.replay_poses`.)
 
 ``--fast`` (default) processes every frame in order with backpressure
 instead of dropping, stamps frames with the file's own time and never reads
