@@ -808,15 +808,18 @@ def main(args) -> int:
 def refined_poses_note(path: Path) -> str | None:
     """What a replay of ``path`` without ``--poses`` should say when it holds refined poses
     (``mocapd refine``'s ``/pose_refined``): they are not played, the frames are fitted
-    again; None for any other input (a video, a recording without them, an unreadable file)."""
+    again; None for any other input (a video, a recording without them, an unreadable file,
+    one without a summary: a note is not worth a pass over a cut-off take)."""
     from mocapd.fitting.anerf.job import REFINED_TOPIC
 
     if path.suffix.lower() != ".mcap" or not path.is_file():
         return None
     try:
-        from mocapd.drivers.recording import recording_topics
+        from mcap.reader import make_reader
 
-        topics = recording_topics(path)
+        with open(path, "rb") as f:
+            summary = make_reader(f).get_summary()
+        topics = {c.topic for c in summary.channels.values()} if summary is not None else set()
     except Exception:  # noqa: BLE001 - only a note: the replay names what is wrong with the file
         return None
     if REFINED_TOPIC not in topics:
