@@ -42,6 +42,7 @@ def test_the_check_renders_both_pose_sets_on_the_same_rays(tmp_path, scene_file)
     tr.train(show_progress=False, stop_at=2)
     a = tr.photometric_check(n_rays=64)
     assert a["rays"] == 64 and a["input_poses"] == a["refined_poses"] and 0 < a["input_poses"] < 1
+    assert a["diff_se"] == 0.0
     gen = tr.gen.get_state().clone()
     with torch.no_grad():
         tr.trans += 0.2
@@ -51,17 +52,33 @@ def test_the_check_renders_both_pose_sets_on_the_same_rays(tmp_path, scene_file)
     assert torch.equal(tr.gen.get_state(), gen)
 
 
-def test_refined_or_input_decides_on_the_check_of_poses_that_moved():
-    from mocapd.fitting.anerf.job import refined_or_input
+def test_the_verdict_counts_a_difference_within_noise_as_no_change():
+    """The demo's numbers: a 320-iteration job (4 pose steps) 0.06604 against 0.06612 with a
+    standard error of 0.00009 is no measurable change; the 800-iteration one 0.05588 against
+    0.05785 (se 0.00019) is better; worse by more than 2 se keeps the input poses."""
+    from mocapd.fitting.anerf.job import photo_verdict, refined_or_input
 
     rep = {"iters": 10, "pose_active_from": 5, "pose_change": {"mean_joint_mm": 14.6},
-           "photo_check": {"input_poses": 0.0664, "refined_poses": 0.0667, "rays": 4096}}
-    why = refined_or_input(rep)
-    assert "0.0667 against 0.0664 on the same 4096 rays" in why and "14.6 mm" in why
-    assert refined_or_input({**rep, "photo_check": {"input_poses": 0.0667, "refined_poses": 0.0664}}) is None
-    assert refined_or_input({**rep, "pose_active_from": None}) is None  # never released: nothing moved
-    assert refined_or_input({**rep, "pose_active_from": 10}) is None
-    assert refined_or_input({k: v for k, v in rep.items() if k != "photo_check"}) is None  # an older report
+           "photo_check": {"input_poses": 0.0664, "refined_poses": 0.0667, "diff_se": 0.0001, "rays": 4096}}
+    verdict, why = photo_verdict(rep)
+    assert verdict == "worse" and why == refined_or_input(rep)
+    assert "0.0667 refined against 0.0664 input, the same 4096 rays" in why and "14.6 mm" in why
+    assert "±0.0002 is noise" in why
+
+    def with_check(**c):
+        return {**rep, "photo_check": {**rep["photo_check"], **c}}
+
+    assert photo_verdict(with_check(input_poses=0.06612, refined_poses=0.06604, diff_se=9e-5))[0] == \
+        "no measurable change"
+    assert refined_or_input(with_check(input_poses=0.06612, refined_poses=0.06604, diff_se=9e-5)) is None
+    assert photo_verdict(with_check(input_poses=0.06612, refined_poses=0.06625, diff_se=9e-5))[0] == \
+        "no measurable change"  # (worse by less than 2 se)
+    assert photo_verdict(with_check(input_poses=0.05785, refined_poses=0.05588, diff_se=0.00019))[0] == "better"
+    no_se = {k: v for k, v in rep["photo_check"].items() if k != "diff_se"}
+    assert photo_verdict({**rep, "photo_check": no_se})[0] == "worse"  # (no noise estimate: as measured)
+    assert photo_verdict({**rep, "pose_active_from": None}) == (None, "")  # never released: nothing moved
+    assert photo_verdict({**rep, "pose_active_from": 10}) == (None, "")
+    assert photo_verdict({k: v for k, v in rep.items() if k != "photo_check"}) == (None, "")  # an older report
 
 
 def test_a_job_whose_refined_poses_render_worse_writes_its_input_poses(tmp_path, scene_file, monkeypatch, caplog):
@@ -72,7 +89,8 @@ def test_a_job_whose_refined_poses_render_worse_writes_its_input_poses(tmp_path,
     over = {**TINY, "pose_step_every": 1}
     good = run_job(scene_file, tmp_path / "a", refine_cfg(tmp_path), overrides=over, show_progress=False)
     chk = good["report"]["photo_check"]
-    assert good["poses_written"] == ("input" if chk["refined_poses"] > chk["input_poses"] else "refined")
+    worse = chk["refined_poses"] - chk["input_poses"] > 2 * chk["diff_se"]
+    assert good["poses_written"] == ("input" if worse else "refined") and good["photo_verdict"] is not None
     assert good["report"]["pose_change"]["mean_trans_mm"] > 0  # (the poses did move)
     moved = _amass(good)
 
@@ -80,7 +98,7 @@ def test_a_job_whose_refined_poses_render_worse_writes_its_input_poses(tmp_path,
 
     def worse(self, n_rays=4096):
         r = real(self, n_rays)
-        return {**r, "refined_poses": r["input_poses"] + 0.01}
+        return {**r, "refined_poses": r["input_poses"] + 0.01 + 2 * r["diff_se"]}
 
     monkeypatch.setattr(T.ANeRFTrainer, "photometric_check", worse)
     res = run_job(scene_file, tmp_path / "b", refine_cfg(tmp_path), overrides=over, show_progress=False)
@@ -91,7 +109,9 @@ def test_a_job_whose_refined_poses_render_worse_writes_its_input_poses(tmp_path,
     z = _amass(res)
     np.testing.assert_allclose(z["poses"], sc.pose_aa.reshape(sc.n_frames, 72), atol=1e-9)
     np.testing.assert_allclose(z["trans"], sc.trans, atol=1e-9)
-    assert not np.allclose(moved["trans"], sc.trans, atol=1e-6)  # what it would have written
+    assert res["report"]["pose_change"]["mean_trans_mm"] > 0  # what it would have written had moved
+    if good["poses_written"] == "refined":  # (the same job, unpatched: its refined poses written)
+        assert not np.allclose(moved["trans"], sc.trans, atol=1e-6)
 
 
 def test_the_worker_status_says_the_input_poses_were_written(tmp_path, scene_file, monkeypatch):

@@ -25,6 +25,7 @@ import contextlib
 import errno
 import json
 import logging
+import math
 import os
 import shutil
 import time
@@ -321,20 +322,38 @@ def refined_poses(scene: RefineScene, refined: dict, body=None) -> list:
     return out
 
 
-def refined_or_input(rep: dict) -> str | None:
-    """Why the job writes the input poses instead of the refined ones (None: it writes the
-    refined ones): its poses moved, and the model as trained explains the images worse at
-    the refined poses than at the input ones (``report["photo_check"]``, the same rays)."""
+def photo_verdict(rep: dict) -> tuple[str | None, str]:
+    """What the job's photometric check (``report["photo_check"]``: the model as trained at the
+    input poses and at the refined ones, the same rays) says of poses that moved: "better",
+    "worse" (each by more than 2 standard errors of the paired difference) or "no measurable
+    change"; (None, "") when the poses never moved or the report has no check. With it, the
+    words for the log and result.json."""
     chk = rep.get("photo_check") or {}
     moved = rep.get("pose_active_from") is not None and rep["pose_active_from"] < rep.get("iters", 0)
     a, b = chk.get("input_poses"), chk.get("refined_poses")
-    if not moved or a is None or b is None or not b > a:
-        return None
-    moved_mm = (rep.get("pose_change") or {}).get("mean_joint_mm", float("nan"))
-    return (f"the refined poses explain the images worse than the input poses (photometric L1 {b:.4f} "
-            f"against {a:.4f} on the same {chk.get('rays')} rays, the model as trained): the input poses are "
-            f"written as the job's result, unchanged (the refinement had moved the joints {moved_mm:.1f} mm "
-            "on average; more iterations, --iters, let the model and the poses settle)")
+    if not moved or a is None or b is None:
+        return None, ""
+    se = chk.get("diff_se")
+    tol = 2.0 * se if se is not None and math.isfinite(se) else 0.0
+    mm = (rep.get("pose_change") or {}).get("mean_joint_mm", float("nan"))
+    seen = (f"photometric L1 {b:.4f} refined against {a:.4f} input, the same {chk.get('rays')} rays, "
+            f"the model as trained; ±{tol:.4f} is noise")
+    if b - a > tol:
+        return "worse", (f"the refined poses explain the images worse than the input poses ({seen}): the input "
+                         f"poses are written as the job's result, unchanged (the refinement had moved the joints "
+                         f"{mm:.1f} mm on average; more iterations, --iters, let the model and the poses settle)")
+    if a - b > tol:
+        return "better", f"the refined poses explain the images better than the input poses ({seen})"
+    return "no measurable change", (f"the refined poses explain the images no better than the input poses "
+                                    f"({seen}): their change ({mm:.1f} mm on average) is the priors' and "
+                                    "noise's; more iterations, --iters, let the photometric term decide")
+
+
+def refined_or_input(rep: dict) -> str | None:
+    """Why the job writes the input poses instead of the refined ones (None: it writes the
+    refined ones): :func:`photo_verdict` says "worse"."""
+    verdict, why = photo_verdict(rep)
+    return why if verdict == "worse" else None
 
 
 def output_stem(path) -> str:
@@ -633,9 +652,14 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
     if not rep.get("iters"):
         return {"finished": False, "step": rep.get("step")}
     stem = output_stem(input_path)
-    refined, kept = trainer.refined(), refined_or_input(rep)
+    refined = trainer.refined()
+    verdict, said = photo_verdict(rep)
+    kept = said if verdict == "worse" else None
+    if verdict in ("worse", "no measurable change"):  # (not handed on as a refinement in silence)
+        log.warning("%s: %s", input_path, said)
+    elif verdict:
+        log.info("%s: %s", input_path, said)
     if kept is not None:  # a refinement that made the poses worse is not handed on as one
-        log.warning("%s: %s", input_path, kept)
         refined = {**refined, "pose_aa": np.asarray(scene.pose_aa, np.float64),
                    "trans": np.asarray(scene.trans, np.float64), "joints": refined["joints_init"]}
     poses = refined_poses(scene, refined, body)
@@ -647,7 +671,7 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
             # what it did (report.json's, for a copy read without its job folder)
             "pose_active_from": rep.get("pose_active_from"), "photo_first": rep.get("photo_first"),
             "photo_final": rep.get("photo_final"), "psnr_box_db": rep.get("psnr_box_db"),
-            "poses_written": "input" if kept else "refined",
+            "poses_written": "input" if kept else "refined", "photo_verdict": verdict,
             **{f"photo_check_{k}": v for k, v in (rep.get("photo_check") or {}).items()},
             **{k: rep.get("pose_change", {}).get(k) for k in ("mean_joint_mm", "max_joint_mm", "mean_rotation_deg",
                                                              "mean_trans_mm")}}
@@ -655,7 +679,7 @@ def _run_job(input_path: Path, out: Path, cfg, dev, progress, show_progress, ove
         meta["truncated"] = scene.meta["truncated"]
     files = write_outputs(out, stem, poses, input_path, scene.fps, meta, gender=getattr(body, "gender", None))
     result = {"finished": True, "input": str(input_path), "report": {k: v for k, v in rep.items() if k != "settings"},
-              "files": files, "poses_written": "input" if kept else "refined",
+              "files": files, "poses_written": "input" if kept else "refined", "photo_verdict": verdict,
               **({"input_kept": kept} if kept else {}), "frames": scene.n_frames, "cameras": [c.name for c in scene.cameras],
               "device": str(dev), **({"truncated": meta["truncated"]} if "truncated" in meta else {})}
     tmp = out / "result.json.tmp"

@@ -599,7 +599,7 @@ class ANeRFTrainer:
         return psnr(se / max(n, 1))
 
     @torch.no_grad()
-    def photometric_check(self, n_rays: int = 4096) -> dict:
+    def photometric_check(self, n_rays: int = 16384) -> dict:
         """The photometric L1 of the model as trained, rendered at the input (realtime) poses
         and at the refined ones, on the same ``n_rays`` person rays (a fixed draw, no sample
         jitter or density noise): whether the pose steps made the images better explained
@@ -610,7 +610,8 @@ class ANeRFTrainer:
         g = torch.Generator(device=self.dev)
         g.manual_seed(s.seed + 7919)  # (not the training generator: the check changes no later step)
         n = min(int(n_rays), self.pix.numel())
-        flat = self.pix[torch.randperm(self.pix.numel(), generator=g, device=self.dev)[:n]]
+        # (drawn with replacement, as training draws them: no permutation of every person pixel)
+        flat = self.pix[torch.randint(0, self.pix.numel(), (n,), generator=g, device=self.dev)]
         x, y = flat % W, (flat // W) % H
         c, f = (flat // (W * H)) % C, flat // (W * H * C)
         target = self.images[f, c, y, x].float() / 255.0
@@ -618,18 +619,21 @@ class ANeRFTrainer:
         o, d = self.origins[c], self.dirs[c, y, x]
         code = self.codes(f * C + c) if s.code_size > 0 else None
         tau = tau_schedule(self.step, s.tau_start, s.tau_max, s.tau_decade_steps)
-        out = {}
+        out, per_ray = {}, {}
         for key, (r6, tr) in (("input_poses", (self.rot6d_init, self.trans_init)),
                               ("refined_poses", (self.rot6d, self.trans))):
             Rg, J = self._fk(r6, tr)
             cyl = self._cylinder(J)
-            err = 0.0
+            err = torch.empty(n, dtype=torch.float64, device=self.dev)
             for i in range(0, n, s.chunk):
                 sl = slice(i, i + s.chunk)
                 col_c, col_f, _ = self._render_rays(o[sl], d[sl], f[sl], bg[sl], J, Rg, cyl,
                                                     None if code is None else code[sl], tau, train=False)
-                err += float(((col_f if col_f is not None else col_c) - target[sl]).abs().sum())
-            out[key] = err / max(1, 3 * n)
+                err[sl] = ((col_f if col_f is not None else col_c) - target[sl]).abs().mean(-1).double()
+            per_ray[key] = err
+            out[key] = float(err.mean()) if n else math.nan
+        diff = per_ray["refined_poses"] - per_ray["input_poses"]  # paired: the same rays
+        out["diff_se"] = float(diff.std() / math.sqrt(n)) if n > 1 else math.nan
         out["rays"] = n
         return out
 
