@@ -24,6 +24,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -88,6 +89,7 @@ class TrainSettings:
     w_mask: float = 0.0
     w_photo: float = 1.0
     pose_eps: float = 0.01
+    pose_reg_per: Literal["joint", "frame"] = "joint"  # ε per joint, or per frame (the paper's Eq. 2)
     w_pose_reg: float = 2.0
     w_smooth: float = 0.05
     w_anchor: float = 0.0
@@ -331,7 +333,7 @@ class ANeRFTrainer:
         reg = torch.zeros((), device=self.dev)
         smooth = torch.zeros((), device=self.dev)
         if active:
-            reg = pose_regulariser(self.rot6d, self.rot6d_init, s.pose_eps)
+            reg = pose_regulariser(self.rot6d, self.rot6d_init, s.pose_eps, s.pose_reg_per)
             smooth = acceleration_prior(self.rot6d) + acceleration_prior(J)
             loss = loss + s.w_pose_reg * reg + s.w_smooth * smooth
             if s.w_anchor > 0:
@@ -443,7 +445,7 @@ class ANeRFTrainer:
         if not isinstance(st, dict) or st.get("kind") != "mocapd.anerf.checkpoint/1":
             self._set_aside("not a mocapd A-NeRF checkpoint")
             return False
-        if st.get("settings") != asdict(self.s):
+        if not _same_settings(st.get("settings"), asdict(self.s)):
             log.warning("checkpoint %s was made with other settings; starting afresh", self.ckpt_path)
             return False
         key = st.get("scene")
@@ -596,6 +598,45 @@ class ANeRFTrainer:
             n += img.size
         return psnr(se / max(n, 1))
 
+    @torch.no_grad()
+    def photometric_check(self, n_rays: int = 16384) -> dict:
+        """The photometric L1 of the model as trained, rendered at the input (realtime) poses
+        and at the refined ones, on the same ``n_rays`` person rays (a fixed draw, no sample
+        jitter or density noise): whether the pose steps made the images better explained
+        than the poses the job was given. {"input_poses", "refined_poses", "rays"}."""
+        s = self.s
+        C = self.scene.n_cameras
+        H, W = self.scene.hw
+        g = torch.Generator(device=self.dev)
+        g.manual_seed(s.seed + 7919)  # (not the training generator: the check changes no later step)
+        n = min(int(n_rays), self.pix.numel())
+        # (drawn with replacement, as training draws them: no permutation of every person pixel)
+        flat = self.pix[torch.randint(0, self.pix.numel(), (n,), generator=g, device=self.dev)]
+        x, y = flat % W, (flat // W) % H
+        c, f = (flat // (W * H)) % C, flat // (W * H * C)
+        target = self.images[f, c, y, x].float() / 255.0
+        bg = self.bg[c, y, x].float() / 255.0
+        o, d = self.origins[c], self.dirs[c, y, x]
+        code = self.codes(f * C + c) if s.code_size > 0 else None
+        tau = tau_schedule(self.step, s.tau_start, s.tau_max, s.tau_decade_steps)
+        out, per_ray = {}, {}
+        for key, (r6, tr) in (("input_poses", (self.rot6d_init, self.trans_init)),
+                              ("refined_poses", (self.rot6d, self.trans))):
+            Rg, J = self._fk(r6, tr)
+            cyl = self._cylinder(J)
+            err = torch.empty(n, dtype=torch.float64, device=self.dev)
+            for i in range(0, n, s.chunk):
+                sl = slice(i, i + s.chunk)
+                col_c, col_f, _ = self._render_rays(o[sl], d[sl], f[sl], bg[sl], J, Rg, cyl,
+                                                    None if code is None else code[sl], tau, train=False)
+                err[sl] = ((col_f if col_f is not None else col_c) - target[sl]).abs().mean(-1).double()
+            per_ray[key] = err
+            out[key] = float(err.mean()) if n else math.nan
+        diff = per_ray["refined_poses"] - per_ray["input_poses"]  # paired: the same rays
+        out["diff_se"] = float(diff.std() / math.sqrt(n)) if n > 1 else math.nan
+        out["rays"] = n
+        return out
+
     def refined(self) -> dict[str, np.ndarray]:
         """Refined poses; betas and scale are each frame's own, unchanged."""
         with torch.no_grad():
@@ -627,6 +668,8 @@ class ANeRFTrainer:
             "psnr_train_final_db": float(last[:, 3].mean()) if len(hist) else math.nan,
             "psnr_box_db": self.eval_psnr(),
             "pose_active_from": self.pose_active_from,
+            # the model as trained at the input poses and at the refined ones (same rays)
+            "photo_check": self.photometric_check(),
             "pose_change": {
                 "mean_joint_mm": float(dj.mean()), "max_joint_mm": float(dj.max()),
                 "mean_rotation_deg": float(np.degrees(np.arccos(cosang)).mean()),
@@ -641,6 +684,16 @@ class ANeRFTrainer:
         tmp.write_text(json.dumps(rep, indent=2))
         os.replace(tmp, self.out / "report.json")
         return rep
+
+
+def _same_settings(saved, now: dict) -> bool:
+    """A checkpoint's settings are this run's: equal, where a setting the checkpoint does not
+    name (it was made before that setting existed) counts as its default (a job in flight
+    over an upgrade resumes instead of starting afresh)."""
+    if not isinstance(saved, dict) or not set(saved) <= set(now):
+        return False
+    default = {f.name: f.default for f in fields(TrainSettings)}
+    return all(saved.get(k, default[k]) == v for k, v in now.items())
 
 
 def with_overrides(s: TrainSettings, **kw) -> TrainSettings:
