@@ -91,9 +91,16 @@ def run_pose_replay(cfg: Config, path: str | Path, topic: str, *, realtime: bool
     """Play the poses on ``topic`` of the recording ``path`` to ``cfg``'s enabled outputs
     (see the module docstring for the timing); returns a ReplayRun whose results hold the
     poses played (no keypoints). ``stop`` set (a signal) ends it with what was played;
-    SIGUSR1 latches the e-stop as in every replay."""
+    SIGUSR1 latches the e-stop as in every replay, and with hardware outputs the replay's
+    control socket is served (``mocapd estop`` / ``--clear`` reach it, as the fitting replay's)."""
+    from mocapd.daemon.config import HARDWARE_KINDS
     from mocapd.daemon.pipeline import FrameResult, default_components
-    from mocapd.daemon.replay import ReplayRun, _EstopOnSigusr1
+    from mocapd.daemon.replay import (
+        ReplayRun,
+        _EstopOnSigusr1,
+        _ReplayControl,
+        _serve_replay_control,
+    )
 
     poses, left = recorded_poses(path, topic)
     if max_frames is not None:
@@ -118,33 +125,47 @@ def run_pose_replay(cfg: Config, path: str | Path, topic: str, *, realtime: bool
         s.lossless = not paced  # the file sinks keep every pose (as replay --fast)
         if hasattr(s, "body_gender"):
             s.body_gender = gender
-    fanout = comp.make_fanout(sinks)
     holder = SimpleNamespace(estop_latch=None)
     usr1 = _EstopOnSigusr1(holder)
+    ctl = _ReplayControl(usr1)
+    hardware = [o.sink_name for o in outputs if o.kind in HARDWARE_KINDS]
     stop = stop if stop is not None else threading.Event()
     played = []
-    t0 = time.perf_counter()
+    server = None
     first_ns = poses[0].timestamp_ns
+    fanout = None
+    t0 = time.perf_counter()
     try:
+        if hardware:  # (before any sink starts: `mocapd estop` reaches them from the start)
+            server = _serve_replay_control(ctl, hardware, [str(path)])
+            ctl.served = True
+        fanout = ctl.made(comp.make_fanout(sinks))
         fanout.start()
         holder.estop_latch = getattr(fanout, "latch", None)
         usr1.started()
+        latch = holder.estop_latch
         for p in poses:
             if paced:
-                wait = (p.timestamp_ns - first_ns) * 1e-9 - (time.perf_counter() - t0)
-                if wait > 0 and stop.wait(wait):
-                    break
+                while (wait := (p.timestamp_ns - first_ns) * 1e-9 - (time.perf_counter() - t0)) > 0:
+                    if stop.wait(min(wait, 0.2)):
+                        break
+                    _say(ctl, latch)
             if stop.is_set():
                 break
+            _say(ctl, latch)
             fanout.publish(p)
             played.append(p)
+        _say(ctl, latch)
     except KeyboardInterrupt:
         log.warning("interrupted: writing what was played")
     finally:
         try:
-            fanout.stop(timeout=max(2.0, cfg.daemon.shutdown_timeout_s))  # each eases to neutral, switches off
+            if fanout is not None:
+                fanout.stop(timeout=max(2.0, cfg.daemon.shutdown_timeout_s))  # each eases to neutral, switches off
         finally:
             usr1()
+            if server is not None:  # (after the sinks' stop: an e-stop reaches their ease to neutral)
+                server.stop()
     wall = time.perf_counter() - t0
     if usr1.tripped:
         log.warning("SIGUSR1: e-stop latched: the outputs were off from then on")
@@ -159,6 +180,12 @@ def run_pose_replay(cfg: Config, path: str | Path, topic: str, *, realtime: bool
     extra = {"poses_topic": topic, "poses_in_recording": len(poses), "paced": paced, "recorded_span_s": span,
              "gender": gender, "output_losses": losses, "left_out": left}
     return ReplayRun(results, [], wall, stats, {}, None, extra)
+
+
+def _say(ctl, latch) -> None:
+    """The e-stop's changes in the log as they happen (whoever tripped or cleared the latch)."""
+    if latch is not None:
+        ctl.say(bool(latch.tripped), str(getattr(latch, "reason", "") or ""))
 
 
 def summary_rows(run) -> list[tuple[str, str]]:

@@ -184,3 +184,87 @@ def test_replaying_a_refined_take_without_poses_says_its_refined_poses_are_not_p
     # the replay itself logs it (it fails later: this take has no camera frames)
     rc = cli.main(["replay", str(take), "--no-outputs", "--out-poses", str(tmp_path / "p.npz")])
     assert rc == 2 and "--poses /pose_refined" in caplog.text
+
+
+def test_mocapd_estop_reaches_a_replay_of_poses_driving_hardware(tmp_path, monkeypatch, capsys):
+    """`replay --poses` to a robot: the fitting replay serves its control socket
+    (replay-<pid>.sock) so that `mocapd estop` stops its hardware; the poses replay built its
+    own sinks and served none ("no running mocapd", the ODrive went on). An ODrive node on
+    python-can's virtual bus says what it was told: closed loop at the connect, idle at the
+    e-stop, closed loop again after `mocapd estop --clear`."""
+    import struct
+    import threading
+
+    import can
+
+    from mocapd.daemon.replay_poses import run_pose_replay
+    from mocapd.drivers.outputs import odrive
+    from mocapd.drivers.recording import McapRecorder
+    from mocapd.fitting.toy_body import make_toy_body
+
+    body = make_toy_body()
+    rec_path = tmp_path / "robot.refined.mcap"
+    with McapRecorder(rec_path) as rec:
+        for k in range(60):  # 3 s at 20 fps
+            rec.write_pose(_pose(body, k, 0.3), topic="/pose_refined")
+    chan = f"rpe-{tmp_path.name}"
+    cfg_path = tmp_path / "robot.toml"
+    cfg_path.write_text(f"""
+[[outputs]]
+kind = "odrive"
+interface = "virtual"
+port = "{chan}"
+heartbeat_timeout_s = 0
+ramp_s = 0.2
+
+[[outputs.channels]]
+name = "elbow"
+index = 3
+joint = "l_elbow"
+angle = "euler_z"
+unit = "turns"
+neutral = 0.0
+min = -0.5
+max = 0.5
+max_speed = 2.0
+""")
+    rdir = tmp_path / "run"
+    monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(rdir))
+    states: list[int] = []
+    bus = can.Bus(chan, interface="virtual")
+    halt = threading.Event()
+
+    def node():
+        while not halt.is_set():
+            m = bus.recv(0.05)
+            if m is not None and odrive.split_id(m.arbitration_id) == (3, odrive.SET_AXIS_STATE):
+                states.append(struct.unpack_from("<I", bytes(m.data))[0])
+
+    threading.Thread(target=node, daemon=True).start()
+    out: dict = {}
+    t = threading.Thread(target=lambda: out.setdefault("run", run_pose_replay(
+        load_config(cfg_path), rec_path, "/pose_refined")), daemon=True)
+    try:
+        t.start()
+        end = time.monotonic() + 10
+        while time.monotonic() < end and (not list(rdir.glob("replay-*.sock")) or 8 not in states):
+            time.sleep(0.02)
+        assert list(rdir.glob("replay-*.sock")) and states == [8], states
+        assert cli.main(["estop"]) == 0
+        assert "e-stop LATCHED (mocapd estop)" in capsys.readouterr().out
+        end = time.monotonic() + 5
+        while time.monotonic() < end and states[-1] != 1:
+            time.sleep(0.02)
+        assert states[-1] == 1, states  # idle: the e-stop's safe-off
+        assert cli.main(["estop", "--clear"]) == 0
+        end = time.monotonic() + 5
+        while time.monotonic() < end and states[-1] != 8:
+            time.sleep(0.02)
+        assert states[-1] == 8, states  # closed loop again after the clear
+        t.join(15)
+        assert not t.is_alive() and out["run"].frames == 60
+        assert not list(rdir.glob("replay-*.sock"))  # removed at the end
+    finally:
+        halt.set()
+        t.join(5)
+        bus.shutdown()
