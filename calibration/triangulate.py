@@ -739,3 +739,39 @@ def one_view(cam: CameraModel, uv: np.ndarray, conf: np.ndarray, prior: np.ndarr
         uv, conf, swapped = np.asarray(uv, np.float64), np.asarray(conf, np.float64), np.zeros(0, bool)
     xyz, c3 = on_rays(cam, uv, conf, prior)
     return xyz, c3, uv, conf, swapped
+
+
+def swaps_against_previous(uv: np.ndarray, conf: np.ndarray, prev_uv: np.ndarray, prev_conf: np.ndarray,
+                           groups: list[list[tuple[int, int]]], scale_px: float, min_conf: float = 0.3,
+                           min_move: float = 0.3, ratio: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """A lone view's left/right swaps against its own previous frame, in the image (no
+    camera model needed: an uncalibrated webcam too). Over the pairs seen in both frames
+    above ``min_conf``, a group whose points as labelled lie more than ``min_move`` x
+    ``scale_px`` from the previous frame's (a swap-free size of the body in pixels: its
+    neck-hip length) and less than ``ratio`` times as far exchanged is swapped; one that
+    moved that far and is nearer neither way (a frame that exchanged only some of its
+    points) is unsure: the caller keeps the previous frame as the group's reference rather
+    than this one. A real crossing of the legs or arms moves a few pixels a frame, under
+    ``min_move``. -> ``swapped (G,)``, ``unsure (G,)`` bool; the caller exchanges the rows."""
+    uv = np.asarray(uv, dtype=np.float64)
+    prev_uv = np.asarray(prev_uv, dtype=np.float64)
+    swapped = np.zeros(len(groups), dtype=bool)
+    unsure = np.zeros(len(groups), dtype=bool)
+    if not (np.isfinite(scale_px) and scale_px > 0):
+        return swapped, unsure
+    for gi, g in enumerate(groups):
+        a = np.array([p[0] for p in g])
+        b = np.array([p[1] for p in g])
+        m = (conf[a] > min_conf) & (conf[b] > min_conf) & (prev_conf[a] > min_conf) & (prev_conf[b] > min_conf)
+        if not m.any():
+            continue
+        a, b = a[m], b[m]
+        e_as = np.concatenate([np.linalg.norm(uv[a] - prev_uv[a], axis=1),
+                               np.linalg.norm(uv[b] - prev_uv[b], axis=1)]).mean()
+        e_sw = np.concatenate([np.linalg.norm(uv[a] - prev_uv[b], axis=1),
+                               np.linalg.norm(uv[b] - prev_uv[a], axis=1)]).mean()
+        if not (np.isfinite(e_as) and np.isfinite(e_sw)) or e_as <= min_move * scale_px:
+            continue
+        swapped[gi] = e_sw < ratio * e_as
+        unsure[gi] = not swapped[gi] and not e_as < ratio * e_sw
+    return swapped, unsure

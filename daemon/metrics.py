@@ -174,7 +174,7 @@ COUNTERS: dict[str, tuple[str, list[str]]] = {
                              "model.min_presence)", ["camera"]),
     "mocapd_sets_fused": ("frame sets fused, by how many camera views they held", ["views"]),
     "mocapd_poses_published": ("poses handed to the sinks", []),
-    "mocapd_swaps": ("left/right label swaps of one view undone before triangulation", ["camera", "group"]),
+    "mocapd_swaps": ("left/right label swaps of one view undone (before triangulation, or a lone view against its previous frame)", ["camera", "group"]),
     "mocapd_jumps": ("3D keypoints held out of a frame: they jumped farther than a body part can move", []),
     "mocapd_cuts": ("frames whose picture changed at once (a cut in the video, the camera moved): the tracking "
                     "restarted there unless another calibrated view was continuous (filter.cut_min_similarity)",

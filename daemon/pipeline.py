@@ -94,6 +94,12 @@ SWAP_GROUP_NAMES = LR_GROUP_NAMES
 SWAP_GROUPS = LR_GROUPS
 # the previous frame set's fused keypoints help decide a swap when they are this recent
 SWAP_PRIOR_MAX_NS = 100_000_000
+# a lone view (no calibrated rig) is checked against its own previous frame while that frame is
+# this recent (and within filter.lost_after_s)
+SWAP_PREVIOUS_MAX_NS = 250_000_000
+# ... and a group exchanged back on every frame for this long is taken as the view gives it again
+# (a track that started with the labels the wrong way round would otherwise keep them so)
+SWAP_PREVIOUS_RUN_MAX_NS = 500_000_000
 # a set with one calibrated view of the person (a slower camera's set, the others occluded)
 # places each keypoint on its ray at the last triangulated set's depth while that set is this
 # recent; later it is lifted (on the Pose2Sim demo at 60 fps, against the other views'
@@ -126,6 +132,9 @@ class Components:
     # a set's only calibrated view placed by the last triangulated set (calibration.triangulate.one_view):
     # (cam, uv (N,2), conf (N,), prior (N,3), groups) -> (xyz, conf3, uv, conf, swapped (G,)); None: lifted
     one_view: Callable[..., tuple] | None = None
+    # a lone view's swaps against its own previous frame (calibration.triangulate.swaps_against_previous):
+    # (uv, conf, prev_uv, prev_conf, groups, scale_px) -> (swapped (G,), unsure (G,)); None: not checked
+    swaps_previous: Callable[..., tuple] | None = None
     # several people in view: mocapd.calibration.association (choose_views, aim_point,
     # body_from_points, body_points, person_size_px, region_in_view) or a stand-in; None: no check
     association: Any = None
@@ -163,6 +172,7 @@ def default_components() -> Components:
     load_calib = imp("mocapd.calibration.formats", "load_calibration", "calibration files")
     swaps = imp("mocapd.calibration.triangulate", "correct_swaps", "left/right swap correction")
     one_view = imp("mocapd.calibration.triangulate", "one_view", "one calibrated view on its rays")
+    swaps_previous = imp("mocapd.calibration.triangulate", "swaps_against_previous", "left/right swap correction")
     anatomy = imp("mocapd.calibration.triangulate", "Anatomy", "left/right swap correction")
     if isinstance(anatomy, type):  # (not the stand-in of a missing module)
         swaps = functools.partial(swaps, anatomy=anatomy(**SWAP_ANATOMY))
@@ -192,6 +202,7 @@ def default_components() -> Components:
         load_calibration=load_calib,
         correct_swaps=swaps,
         one_view=one_view,
+        swaps_previous=swaps_previous,
         association=association,
     )
 
@@ -976,6 +987,9 @@ class Pipeline:
         self._jump_frame: str | None = None
         self._jumps = 0  # keypoints held out by the jump gate
         self._swap_prior: tuple[int, np.ndarray] | None = None  # (t_ns, (26, 3) world, NaN unseen)
+        # a lone view's previous frame per camera and swap group: (t_ns, uv (26, 2), conf (26,),
+        # since when the group has been exchanged back on every frame, or None)
+        self._swap_previous: dict[str, list[tuple[int, np.ndarray, np.ndarray, int | None] | None]] = {}
         # each view of a set brought to the set's time (calibration.align: cameras without
         # hardware sync), and per camera the sets it was interpolated in
         self._aligner = None
@@ -1973,6 +1987,7 @@ class Pipeline:
             if self._jump_gate is not None:
                 self._jump_gate.reset()
             self._swap_prior = None
+            self._swap_previous.clear()
             if self._aligner is not None:
                 self._aligner.reset()
         ts = min(v.frame.timestamp_ns for v in present.values())
@@ -2155,6 +2170,8 @@ class Pipeline:
                                         float(good[k].conf.sum()), k))
         cm = self._camera_model(name, present[name], calib)
         det = self.workers[name].detector if name in self.workers else None
+        if not self.multiview and self.comp.swaps_previous is not None:
+            good = {**good, name: self._swaps_against_previous(name, good[name], ts)}
         kp3 = self.comp.lift(good[name], cm, scale_m=self.cfg.model.stature_m,
                              depth_m=getattr(present[name].frame, "depth_m", None),
                              depth_unit=getattr(det, "depth_unit", "pixels"))
@@ -2165,6 +2182,54 @@ class Pipeline:
             kp3 = dataclasses.replace(kp3, cameras=(name,), uv_px=good[name].uv_px[None],
                                       uv_conf=good[name].conf[None])
         return dataclasses.replace(kp3, timestamp_ns=ts, seq=seq)
+
+    def _swaps_against_previous(self, name: str, kp: Keypoints2p5D, ts: int) -> Keypoints2p5D:
+        """A lone view (no calibrated rig to check it against) that took the left leg (arm,
+        eye) for the right one, as its own previous frame shows: each swap group is compared
+        with the group's reference, the last frame of this camera that decided it (a frame
+        that exchanged only some of its points keeps the one before), while that is at most
+        ``SWAP_PREVIOUS_MAX_NS`` old and within ``filter.lost_after_s``: not on a track's
+        first frame, nor after a cut, another person or a clock jump (they clear the
+        references). A swapped group's rows are exchanged back, counted as the rig's swaps;
+        one exchanged back on every frame for ``SWAP_PREVIOUS_RUN_MAX_NS`` is taken as the view
+        gives it from then on (the reference was the wrong one: a track that began swapped)."""
+        refs = self._swap_previous.setdefault(name, [None] * len(SWAP_GROUPS))
+        window = min(SWAP_PREVIOUS_MAX_NS, int(self.cfg.filter.lost_after_s * 1e9))
+        neck, hip = HALPE_INDEX["neck"], HALPE_INDEX["hip"]
+        scale = float(np.linalg.norm(kp.uv_px[neck] - kp.uv_px[hip])) if min(kp.conf[neck], kp.conf[hip]) > 0.3 else np.nan
+        swap_rows: list[tuple[int, int]] = []
+        keep = np.zeros(len(SWAP_GROUPS), dtype=bool)
+        since: list[int | None] = [None] * len(SWAP_GROUPS)
+        for gi, group in enumerate(SWAP_GROUPS):
+            ref = refs[gi]
+            if ref is None or not 0 < ts - ref[0] <= window:
+                continue
+            swapped, unsure = self.comp.swaps_previous(kp.uv_px, kp.conf, ref[1], ref[2], [group], scale)
+            keep[gi] = bool(unsure[0])
+            if keep[gi]:
+                since[gi] = ref[3]
+            if swapped[0] and (ref[3] is None or ts - ref[3] < SWAP_PREVIOUS_RUN_MAX_NS):
+                swap_rows += group
+                since[gi] = ts if ref[3] is None else ref[3]
+                key = f"{name}:{SWAP_GROUP_NAMES[gi]}"
+                self._swaps[key] = self._swaps.get(key, 0) + 1
+        if swap_rows:
+            a = np.array([p[0] for p in swap_rows])
+            b = np.array([p[1] for p in swap_rows])
+
+            def exchange(x):
+                if x is None:
+                    return None
+                x = np.array(x, copy=True)
+                x[a], x[b] = x[b].copy(), x[a].copy()
+                return x
+
+            kp = dataclasses.replace(kp, uv_px=exchange(kp.uv_px), rel_depth=exchange(kp.rel_depth),
+                                     conf=exchange(kp.conf), world_m=exchange(kp.world_m))
+        for gi in range(len(SWAP_GROUPS)):
+            if not keep[gi]:
+                refs[gi] = (ts, np.array(kp.uv_px, dtype=np.float64), np.array(kp.conf, dtype=np.float64), since[gi])
+        return kp
 
     # -- fitting, filter, tracking, publish ---------------------------------
     def _fit_cameras(self, kp3d: Keypoints3D, calib: dict) -> dict:
@@ -2489,7 +2554,7 @@ class Pipeline:
             "multiview": self.multiview,
             # "compiled" | "numpy" (kernels still compiling in the background) | None
             "fit_path": getattr(self.fitter, "path", None),
-            # left/right label swaps undone before triangulation, per "camera:group"
+            # left/right label swaps undone (before triangulation; a lone view before lifting), per "camera:group"
             "swaps": dict(self._swaps),
             # frame sets each camera followed another person than the rig's, left out of the fusion
             "other_person": dict(self._other_person),
