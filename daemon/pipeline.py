@@ -2181,8 +2181,10 @@ class Pipeline:
                                         float(good[k].conf.sum()), k))
         cm = self._camera_model(name, present[name], calib)
         det = self.workers[name].detector if name in self.workers else None
+        doubtful = False  # labels exchanged back or left undecided: the fit's 2D term is left out
         if not self.multiview and self.comp.swaps_previous is not None:
-            good = {**good, name: self._swaps_against_previous(name, good[name], ts)}
+            kp, doubtful = self._swaps_against_previous(name, good[name], ts)
+            good = {**good, name: kp}
         kp3 = self.comp.lift(good[name], cm, scale_m=self.cfg.model.stature_m,
                              depth_m=getattr(present[name].frame, "depth_m", None),
                              depth_unit=getattr(det, "depth_unit", "pixels"))
@@ -2192,9 +2194,14 @@ class Pipeline:
         if kp3.uv_px is None:
             kp3 = dataclasses.replace(kp3, cameras=(name,), uv_px=good[name].uv_px[None],
                                       uv_conf=good[name].conf[None])
+        if doubtful and kp3.uv_conf is not None:
+            # a frame whose labels were exchanged back, or partly exchanged: its 2D keypoints
+            # at the full L2D weight turned a calibrated view's fitted root > 45 deg between two
+            # frames (the demo's cam02 alone: 7 frames, 0 without); the lifted points keep the 3D term
+            kp3 = dataclasses.replace(kp3, uv_conf=np.zeros_like(np.asarray(kp3.uv_conf, dtype=np.float64)))
         return dataclasses.replace(kp3, timestamp_ns=ts, seq=seq)
 
-    def _swaps_against_previous(self, name: str, kp: Keypoints2p5D, ts: int) -> Keypoints2p5D:
+    def _swaps_against_previous(self, name: str, kp: Keypoints2p5D, ts: int) -> tuple[Keypoints2p5D, bool]:
         """A lone view (no calibrated rig to check it against) that took the left leg (arm,
         eye) for the right one, as its own previous frame shows: each swap group is compared
         with the group's reference, the last frame of this camera that decided it (a frame
@@ -2203,7 +2210,9 @@ class Pipeline:
         first frame, nor after a cut, another person or a clock jump (they clear the
         references). A swapped group's rows are exchanged back, counted as the rig's swaps;
         one exchanged back on every frame for ``SWAP_PREVIOUS_RUN_MAX_NS`` is taken as the view
-        gives it from then on (the reference was the wrong one: a track that began swapped)."""
+        gives it from then on (the reference was the wrong one: a track that began swapped).
+        -> (kp, doubtful): doubtful when a group was exchanged back or left undecided (a
+        partly exchanged frame, which keeps its reference)."""
         refs = self._swap_previous.setdefault(name, [None] * len(SWAP_GROUPS))
         window = min(SWAP_PREVIOUS_MAX_NS, int(self.cfg.filter.lost_after_s * 1e9))
         neck, hip = HALPE_INDEX["neck"], HALPE_INDEX["hip"]
@@ -2240,7 +2249,7 @@ class Pipeline:
         for gi in range(len(SWAP_GROUPS)):
             if not keep[gi]:
                 refs[gi] = (ts, np.array(kp.uv_px, dtype=np.float64), np.array(kp.conf, dtype=np.float64), since[gi])
-        return kp
+        return kp, bool(swap_rows) or bool(keep.any())
 
     # -- fitting, filter, tracking, publish ---------------------------------
     def _fit_cameras(self, kp3d: Keypoints3D, calib: dict) -> dict:

@@ -211,3 +211,15 @@ def test_a_calibrated_rig_is_not_checked_against_the_previous_frame():
         cams[f"cam{i}"] = CameraModel(f"cam{i}", K, np.zeros(5), SIZE).look_at([x, 1.0, 4.0], [0, 1.0, 0])
     _, st = _replay(_Seen(cams["cam0"], bad={10: 0}), 15, n_cams=2, calibration=cams, spy=spy)
     assert calls == [] and st["swaps"] == {}
+
+
+def test_a_calibrated_lone_views_doubtful_frames_leave_the_2d_term_out():
+    """One calibrated camera (lifted into its world): frame 10 has the legs exchanged (undone
+    against frame 9), frame 14 only the ankles and heels (undecided). Their 2D keypoints are
+    not given to the fit (uv_conf 0); every other frame's are, at the detector's confidence."""
+    cam = _camera()
+    results, st = _replay(_Seen(cam, bad={10: 0}, stance=3.0, half=(14,)), 20, calibration={"cam0": cam})
+    assert st["swaps"] == {"cam0:legs": 1}
+    for k, r in enumerate(results):
+        assert r.kp3d.frame == "world" and r.kp3d.cameras == ("cam0",)
+        np.testing.assert_array_equal(r.kp3d.uv_conf[0], np.zeros(26) if k in (10, 14) else np.full(26, 0.9), err_msg=f"frame {k}")
