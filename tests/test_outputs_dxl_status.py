@@ -43,6 +43,10 @@ class FakeServoBus(threading.Thread):
         self.goals = {i: [] for i in self.ids}
         self.present = dict.fromkeys(self.ids, 2048)  # counts: 180 degrees
         self.silent: set[int] = set()
+        # an error in the low bits of the servo's status packets (Protocol 2.0 Error field: 2 =
+        # instruction error, ...): such a status carries no data, its alert bit (7) set all the same
+        # while the servo is in hardware error
+        self.status_error = dict.fromkeys(self.ids, 0)
         self.sync_reads = 0  # of the health register (Present Position reads: position_reads)
         self.position_reads = 0
         self.health_reads: list[tuple[int, int]] = []  # (address, length) of each health read answered
@@ -89,7 +93,10 @@ class FakeServoBus(threading.Thread):
                 if i in self.hw_error and i not in self.silent:
                     alert = dynamixel.ALERT if self.hw_error[i] else 0
                     self.health_reads.append((addr, n))
-                    os.write(self.master, dynamixel.status(i, alert, self.registers(i, addr, n)))
+                    if self.status_error[i]:
+                        os.write(self.master, dynamixel.status(i, alert | self.status_error[i]))
+                    else:
+                        os.write(self.master, dynamixel.status(i, alert, self.registers(i, addr, n)))
 
     def registers(self, i, addr, n):
         """Servo ``i``'s control table bytes ``addr``..``addr + n - 1``: Torque Enable (64) and
@@ -229,6 +236,31 @@ def test_one_servos_hardware_error_is_reported_and_the_others_go_on(bus, caplog)
         t = run(s, t, 1.1)
         assert wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 1})  # the clear enabled every servo
         assert s.stats()["device_fault"] == "" and s.stats()["device_faults"] == 1
+    finally:
+        s._shutdown(0.1)
+
+
+def test_a_servo_in_hardware_error_answering_with_an_instruction_error_is_reported_in_hardware_error(bus, caplog):
+    """A status packet with an error in its low bits (here an instruction error, no data) and
+    the alert bit (7) set: the alert says the servo is in hardware error whatever the instruction's
+    result (Protocol 2.0). It counted only as a miss: the servo was reported silent after
+    status_misses reads, as if it had not answered, and its hardware error never."""
+    s = sink_on(bus, status_timeout_ms=200.0)
+    try:
+        t = run(s, 0.0, 0.6)
+        bus.overheat(2)
+        bus.status_error[2] = 2  # instruction error
+        with caplog.at_level("WARNING"):
+            t = run(s, t, 1.6)  # three health reads after the fault
+        st = s.stats()
+        assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, s.last_error
+        assert st["device_fault"].startswith("Dynamixel id 2: hardware error"), st["device_fault"]
+        assert "silent" not in st["device_fault"] and "status instruction error" not in st["device_fault"]
+        said = [r.getMessage() for r in caplog.records if "Dynamixel id 2" in r.getMessage()]
+        assert len(said) == 1 and "hardware error" in said[0], said
+        sent = {i: len(g) for i, g in bus.goals.items()}
+        t = run(s, t, 0.5)
+        assert wait_for(lambda: all(len(bus.goals[i]) >= sent[i] + 40 for i in (1, 3)))
     finally:
         s._shutdown(0.1)
 

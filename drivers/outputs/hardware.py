@@ -1110,7 +1110,12 @@ class DynamixelDriver(Driver):
         limp = []  # healthy servos whose torque is off while the chain's is on
         for i in ids:
             err, data = got.get(i, (0, b""))
-            if i not in got or err & 0x7F or len(data) != length:
+            # the alert bit (7 of the status packet's Error field) says the servo is in hardware
+            # error whatever the instruction's result in the low bits (Protocol 2.0): a servo
+            # answering an instruction error (no data) with it is in hardware error, not silent
+            alert = bool(err & dynamixel.ALERT)
+            reading = not err & 0x7F and len(data) == length
+            if i not in got or not (reading or alert):
                 # silent, or a reply that is no reading (an error in its status packet, a CRC
                 # error of a noisy bus among them: one reconnected the whole chain at once): a miss
                 self._misses[i] += 1
@@ -1126,14 +1131,19 @@ class DynamixelDriver(Driver):
                                  "status_period_s = 0 stops these reads)")
                 continue
             if ("silent", i) in self.device_faults:
-                # (one in hardware error before is not enabled by a reconnect: an e-stop clear does)
-                if i in self._hw_faults:
+                # (one in hardware error, before or now, is not enabled by a reconnect: an e-stop
+                # clear does)
+                if i in self._hw_faults or alert:
                     self.device_faults.pop(("silent", i))
                 else:
                     back.append(i)
             self._misses[i] = 0
+            if not reading:  # the alert alone: its bits unread (the instruction failed)
+                prev = self._hw_faults.get(i)
+                self._hardware_error(i, prev[1] if prev and prev[0] == "error" else 0)
+                continue
             hw = data[-1]
-            if hw or err & dynamixel.ALERT:
+            if hw or alert:
                 self._hardware_error(i, hw)
             elif i in self._hw_faults:
                 self._hardware_error_gone(i, bool(data[0]) if length > 1 else None)
