@@ -604,3 +604,41 @@ def test_the_docs_quote_the_wait_the_code_computes():
     assert said.endswith(f"= {want} waited at most") and "28 ms" not in text
     doc = " ".join(DynamixelDriver.status_wait_s.__doc__.split())
     assert f"= {want} waited at most" in doc and "28 ms" not in doc
+
+
+def test_fault_detect_s_counts_the_health_reads_real_length(monkeypatch):
+    """While the chain's torque is on the health read spans Torque Enable..Hardware Error Status
+    (7 bytes a servo), but fault_detect_s counted a 1-byte read's reply wait: at 57600 baud for 6
+    servos 33.5 ms, the 7-byte read's 42.8 ms, so the sink took a connection for healthy (its
+    back-off reset) before the status_misses reads that find a silent servo could have ended.
+    On the chain's clock: the wait each health read is given, status_misses of them a period
+    apart, fit in fault_detect_s."""
+    ids = [1, 2, 3, 4, 5, 6]
+    bus = WireSpeedServoBus(ids, 57600)
+    cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=57600, channels=channels("dynamixel", 6),
+                       ramp_s=0.1, status_period_s=0.2)
+    s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+    on_the_chains_clock(monkeypatch, bus, s.driver)
+    waits = []
+    try:
+        query = s.driver.link.query
+
+        def timed_query(req, timeout, done):
+            waits.append((req, timeout))
+            return query(req, timeout, done)
+
+        s.driver.link.query = timed_query
+        t = 0.0
+        for _ in range(40):
+            s.submit(make_pose(np.full((24, 3), 0.3)))
+            s._tick(t)
+            bus.sleep(0.01)
+            t += 0.01
+        health = [w for req, w in waits if int.from_bytes(dynamixel.split_packets(req)[0][0][2][:2], "little") != 132]
+        assert health and bus.health_reads and {n for _, n in bus.health_reads} == {7}
+        assert s.driver.fault_detect_s() >= cfg.status_misses * cfg.status_period_s + max(health) - 1e-12
+        assert s.driver.fault_detect_s() == pytest.approx(cfg.status_misses * cfg.status_period_s + max(health))
+    finally:
+        monkeypatch.undo()
+        s._shutdown(0.1)
+        bus.close()

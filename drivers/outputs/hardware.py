@@ -1072,10 +1072,26 @@ class DynamixelDriver(Driver):
         return max(self.cfg.status_timeout_ms / 1000.0, 1.5 * wire + 5e-3)
 
     def fault_detect_s(self) -> float:
-        """``status_misses`` reads ``status_period_s`` apart, the last one waited out."""
+        """``status_misses`` reads ``status_period_s`` apart, the last one waited out: the health
+        read as it is while the chain's torque is on (:meth:`_health_read`), which it is while
+        the sink counts a connection's clean run (it counted a 1-byte read's wait, shorter)."""
         if self.cfg.status_period_s <= 0:
             return 0.0
-        return self.cfg.status_misses * self.cfg.status_period_s + self.status_wait_s(len(self.index))
+        length = self._health_read(torque_on=True)[1]
+        return self.cfg.status_misses * self.cfg.status_period_s + self.status_wait_s(len(self.index), length)
+
+    def _health_read(self, torque_on: bool) -> tuple[int, int]:
+        """(address, length) of the health read. While the torque is on (or a servo is faulted)
+        it spans Torque Enable to Hardware Error Status (X series 64..70, 7 bytes): a servo whose
+        power dipped restarts with its torque off and no error, limp while its goals were still
+        sent (_torque_lost); one rebooted between an enable and this read reports no error
+        either, and only its torque says whether that enable switched it on
+        (_hardware_error_gone). Off (an e-stop), the one byte: at 57600 baud the span's 6 more
+        bytes a servo cost 6.3 ms of the half-duplex bus a read for 6 servos."""
+        span = self.cfg.hardware_error_address - self.cfg.torque_address + 1
+        if torque_on and 1 < span <= 16:
+            return self.cfg.torque_address, span
+        return self.cfg.hardware_error_address, 1
 
     def poll_status(self, now):
         """Every ``status_period_s``: Sync Read of Hardware Error Status. A servo silent for
@@ -1092,17 +1108,7 @@ class DynamixelDriver(Driver):
             return
         self._next_status = now + period
         ids = self.index.tolist()
-        # while the torque is on (or a servo is faulted) the read spans Torque Enable to Hardware
-        # Error Status (X series 64..70, 7 bytes): a servo whose power dipped restarts with its
-        # torque off and no error, limp while its goals were still sent (_torque_lost); one
-        # rebooted between an enable and this read reports no error either, and only its torque
-        # says whether that enable switched it on (_hardware_error_gone). Off (an e-stop), the
-        # one byte: at 57600 baud the span's 6 more bytes a servo cost 6.3 ms of the
-        # half-duplex bus a read for 6 servos.
-        first, length = self.cfg.hardware_error_address, 1
-        span = self.cfg.hardware_error_address - self.cfg.torque_address + 1
-        if (self._hw_faults or self._torque_on) and 1 < span <= 16:
-            first, length = self.cfg.torque_address, span
+        first, length = self._health_read(bool(self._hw_faults) or self._torque_on)
         # (whatever came late after the last read is stale: dropped, not this read's answer)
         got = self._sync_read(first, length)
         silent: dict[int, str] = {}  # the servos with status_misses reads in a row without a reading
