@@ -214,7 +214,9 @@ class FakeMaestro(threading.Thread):
     Get Position (90 ch) answered with the channel's position, low byte first, in quarter-us
     (0: no pulses). ``reply`` can replace the answer's bytes (a partial or garbled reply).
     Get Errors (A1) is answered with ``errors`` (the error register), low byte first, which the
-    read clears, ``errors_delay`` seconds later (None: never answered)."""
+    read clears, ``errors_delay`` seconds later (None: never answered; "next": late, held until
+    the next request the Maestro answers, and sent just before that answer, as a reply later
+    than any wait for it reaches the port: the Maestro answers in order)."""
 
     def __init__(self, positions_us):
         super().__init__(daemon=True)
@@ -251,11 +253,14 @@ class FakeMaestro(threading.Thread):
                     self.targets.append((cmd[1], self.q[cmd[1]] / 4.0))
                 elif cmd[0] == 0x90:
                     out = struct.pack("<H", self.q.get(cmd[1], 0))
-                    os.write(self.master, out if self.reply is None else self.reply(cmd[1], out))
+                    held, self._held = getattr(self, "_held", b""), b""
+                    os.write(self.master, held + (out if self.reply is None else self.reply(cmd[1], out)))
                 elif cmd[0] == 0xA1:
                     self.error_reads += 1
                     out, self.errors = struct.pack("<H", self.errors), 0
-                    if self.errors_delay == 0:
+                    if self.errors_delay == "next":
+                        self._held = out
+                    elif self.errors_delay == 0:
                         os.write(self.master, out)
                     elif self.errors_delay is not None:
                         threading.Timer(self.errors_delay, os.write, (self.master, out)).start()
@@ -452,6 +457,39 @@ def test_a_get_errors_reply_still_on_its_way_is_not_read_as_a_position(caplog):
         assert s.stats()["device_fault"] == "Maestro errors 0x0100: script program counter error"
     finally:
         s.driver.close()
+        m.close()
+
+
+@needs_pty
+def test_a_get_errors_reply_later_than_its_wait_does_not_shift_the_position_read(monkeypatch):
+    """A Get Errors reply later than the wait for it (REPLY_LATENCY_S) that lands during the
+    position read: the Maestro answers in order, so its two bytes came first in the read's
+    reply, and were read as channel 1's position (00 01: 256 quarter-us, 64 us), channel 1's
+    bytes as channel 2's, channel 2's left unread. They are taken as the error register's
+    (reported) and the positions are the channels' own."""
+    from mocapd.drivers.outputs import hardware
+
+    m = FakeMaestro({1: 1200.0, 2: 1800.0})
+    cfg = OutputConfig(kind="maestro", port=m.port, channels=channels("maestro", 2), ramp_s=0.5, rate_hz=50)
+    d = make_driver(cfg)
+    try:
+        monkeypatch.setattr(hardware, "REPLY_LATENCY_S", 0.05)  # (the late reply waits for none of it)
+        d.open()
+        d.enable()
+        m.errors, m.errors_delay = 1 << 8, "next"
+        assert d.send(np.array([1200.0, 1800.0]), 0.0)
+        assert wait_for(lambda: m.error_reads == 1)
+        pos = d.read_positions()
+        assert pos.tolist() == [1200.0, 1800.0]
+        assert d.device_faults == {"errors": "Maestro errors 0x0100: script program counter error"}
+        m.errors_delay = 0  # the next read, with no reply on its way: as before
+        assert d.read_positions().tolist() == [1200.0, 1800.0]
+        m.errors_delay = None  # a Get Errors never answered (its request cut by a safe-off's discard)
+        assert d.send(np.array([1200.0, 1800.0]), 1.0)
+        assert wait_for(lambda: m.error_reads == 2)
+        assert d.read_positions().tolist() == [1200.0, 1800.0]  # the reply as long as the positions: theirs
+    finally:
+        d.close()
         m.close()
 
 

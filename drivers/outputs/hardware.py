@@ -786,11 +786,13 @@ class MaestroDriver(Driver):
                              "UART serial mode?): its error register is not known; status_period_s = 0 stops "
                              "asking", self.cfg.sink_name)
 
-    def _await_errors_reply(self) -> None:
+    def _await_errors_reply(self) -> int:
         """A Get Errors whose reply has not been read yet: wait for it (before a position read,
-        whose reply would otherwise begin with its two bytes)."""
+        whose reply would otherwise begin with its two bytes). Returns how many of its bytes
+        are still to come (0: none awaited, or all in and reported): a reply later than the
+        wait comes ahead of the position read's, the Maestro answering in order."""
         if self._errors_asked is None:
-            return
+            return 0
         end = time.monotonic() + 1.5 * 4 * 10 / self.baudrate + REPLY_LATENCY_S
         while len(self._errors_buf) < 2:
             late = time.monotonic() >= end
@@ -800,7 +802,9 @@ class MaestroDriver(Driver):
             time.sleep(0.0002)
         if len(self._errors_buf) >= 2:
             self._errors_reply(self._errors_buf[:2])
-        self._errors_asked, self._errors_buf = None, b""
+            self._errors_asked, self._errors_buf = None, b""
+            return 0
+        return 2 - len(self._errors_buf)
 
     def _errors_reply(self, reply: bytes) -> None:
         """The error register (low byte first; the read cleared it): each set bit by name in
@@ -845,15 +849,35 @@ class MaestroDriver(Driver):
         """Get Position per channel: the pulse the Maestro puts out now (its Set Speed slew
         included), two bytes each, in quarter-us. 0 is no pulses (the factory start-up, or after
         the safe-off): no position. A reply short of two bytes a channel is not used at all
-        (which bytes belong to which channel is then unknown)."""
+        (which bytes belong to which channel is then unknown). A Get Errors reply later than
+        its wait (:meth:`_await_errors_reply`) comes first: its bytes are taken as the error
+        register's, not as a position (they were: the reply shifted by two bytes); a reply as
+        long as the positions alone, with nothing more for :data:`REPLY_LATENCY_S`, is the
+        positions (the late reply never came)."""
         if self.link.loopback:  # no device answers on loop://: a kind without feedback there
             return None
-        self._await_errors_reply()
+        owed = self._await_errors_reply()
+        if owed:  # (one that came just now: before the query drops what came before its request)
+            self._errors_buf += self.link.read_available()
+            owed = max(0, 2 - len(self._errors_buf))
         proto = self.cfg.protocol or "compact"
         ask = b"".join(maestro.get_position(int(c), proto, self.cfg.device_number) for c in self.index)
         n = 2 * len(self.index)
-        wait = 1.5 * (len(ask) + n) * 10 / self.baudrate + REPLY_LATENCY_S
-        reply = self.link.query(ask, wait, lambda b: len(b) >= n)
+        wait = 1.5 * (len(ask) + n + owed) * 10 / self.baudrate + REPLY_LATENCY_S
+        reply = self.link.query(ask, wait, lambda b: len(b) >= n + owed)
+        if self._errors_asked is not None:  # the late Get Errors: settled by this read either way
+            if owed and len(reply) == n:
+                # the late reply never came (its request cut by a safe-off's discard, or it landed
+                # just before the query dropped what came before it), or it did and the
+                # positions' last bytes are later still: a moment more tells
+                end = time.monotonic() + REPLY_LATENCY_S
+                while len(reply) < n + owed and time.monotonic() < end:
+                    reply += self.link.read_available()
+                    time.sleep(0.0002)
+            if len(reply) == n + owed:
+                self._errors_reply((self._errors_buf + reply[:owed])[:2])
+                reply = reply[owed:]
+            self._errors_asked, self._errors_buf = None, b""  # (any other length: no position used)
         out = np.full(len(self.index), np.nan)
         self.limp = np.zeros(len(self.index), dtype=bool)
         # not a byte back: the Maestro takes no command there either (its targets move nothing)
