@@ -330,3 +330,34 @@ def test_a_hold_inside_the_start_up_ramp_pauses_it(gap):
     held = sum(1 for st_ in states if st_ == "hold")
     done = next(t for t, v in outs if v >= target - 1e-9)
     assert done == pytest.approx(ramp_s + held * tick, abs=0.021)  # the ramp took ramp_s of motion
+
+
+def test_a_channel_rejoining_alone_is_ramped_alone_from_where_it_is():
+    """One actuator back after dropping out alone (an ODrive node asked for closed loop again on
+    its own): its output restarts where it is and blends to the target over ramp_s from the next
+    fresh target, as at a connect; the other channels track on as they were, not ramped again.
+    A non-finite position rejoins nothing."""
+    target = np.array([1800.0, 0.5, 15.0])
+    a, b = layer(ramp_s=1.0), layer(ramp_s=1.0)
+    t = 0.0
+    for s in (a, b):
+        for k in range(100):  # 2.5 s: ramped in, tracking
+            s.update(target, "tracking", k * 0.025)
+            s.step(k * 0.025)
+    t = 100 * 0.025
+    a.rejoin(t, np.array([True, False, False]), np.array([1200.0, np.nan, np.nan]))
+    a.rejoin(t, np.array([False, True, False]), np.array([np.nan, np.nan, np.nan]))  # (no reading: nothing)
+    assert a.output[0] == 1200.0
+    outs = []
+    for _ in range(60):
+        for s in (a, b):
+            s.update(target, "tracking", t)
+            out = s.step(t)
+        outs.append((a.output.copy(), b.output.copy()))
+        t += 0.025
+    # the others as they were (b: no rejoin), channel 0 blended: part-way at half of ramp_s
+    assert all(np.array_equal(x[1:], y[1:]) for x, y in outs)
+    half = outs[19][0][0]  # 0.5 s into its ramp
+    assert 1200.0 + 0.4 * 600 < half < 1200.0 + 0.6 * 600  # the slew alone (800/s): at the target already
+    assert outs[-1][0][0] == pytest.approx(1800.0)  # done after ramp_s
+    assert np.isfinite(out).all()

@@ -189,6 +189,30 @@ class SafetyLayer:
         self._loss_start: float | None = None
         self._estop_gen = self.latch.generation
         self._unwrap_ref: np.ndarray | None = None  # the last fresh target, unwrapped, unclamped
+        self._clear_rejoin()
+
+    def _clear_rejoin(self) -> None:
+        # channels rejoining alone (rejoin): each its own ramp, from where it is, over ramp_s
+        # from its first fresh target (NaN: not started yet)
+        self._rejoin = np.zeros(self.neutral.shape, dtype=bool)
+        self._rejoin_t0 = np.full(self.neutral.shape, np.nan)
+        self._rejoin_from = self.output.copy()
+
+    def rejoin(self, t: float, mask, start_from) -> None:
+        """Channels ``mask`` (bool (C,)) take up again alone (an actuator that dropped out and is
+        back, the others tracking on): their output restarts at ``start_from`` (where they are,
+        read from the device; a non-finite entry is not rejoined), each ramped to the target
+        over ``ramp_s`` from the first fresh target, as at a connect, the other channels as
+        they were. A hold or a loss meanwhile restarts their ramp from where they are then."""
+        m = np.asarray(mask, dtype=bool)
+        src = np.asarray(start_from, dtype=np.float64)
+        if m.shape != self.output.shape or src.shape != self.output.shape:
+            raise ValueError("rejoin: mask and start_from must be (C,) arrays")
+        m = m & np.isfinite(src)
+        self.output[m] = np.clip(src[m], self.lo[m], self.hi[m])
+        self._rejoin |= m
+        self._rejoin_t0[m] = np.nan
+        self._rejoin_from[m] = self.output[m]
 
     def resume_from(self, t: float, start_from) -> None:
         """Leaving an e-stop: the output restarts where the actuators are (``start_from``, read
@@ -200,6 +224,7 @@ class SafetyLayer:
         self._start_ramp(t)
         self._loss_start = None
         self._unwrap_ref = None
+        self._clear_rejoin()  # (every channel ramps from here)
 
     def update(self, commands, tracking: str, t: float) -> bool:
         """Offer a fresh pose's raw commands (C,). Returns False if rejected (non-finite)."""
@@ -296,6 +321,17 @@ class SafetyLayer:
             self._ramp_a = min(max(a, 0.0), 1.0)  # how far the blend got (a hold pauses it there)
             if a < 1.0:
                 goal = self._ramp_from + max(a, 0.0) * (goal - self._ramp_from)
+        if self._rejoin.any():
+            r = self._rejoin
+            if self.state in ("ramp", "tracking"):
+                start = r & np.isnan(self._rejoin_t0)  # its first fresh target: the ramp starts here
+                self._rejoin_t0[start] = t
+                self._rejoin_from[start] = self.output[start]
+                a = np.clip((t - self._rejoin_t0) / self.ramp_s, 0.0, 1.0)
+                goal = np.where(r, self._rejoin_from + a * (goal - self._rejoin_from), goal)
+                self._rejoin &= a < 1.0
+            else:  # held or easing with the others: its ramp starts again when targets come back
+                self._rejoin_t0[r] = np.nan
         goal = np.clip(goal, self.lo, self.hi)
         lim = speed * dt
         out = self.output + np.clip(goal - self.output, -lim, lim)
@@ -306,6 +342,7 @@ class SafetyLayer:
         return out.copy()
 
     def _start_ramp(self, t: float) -> None:
+        self._clear_rejoin()  # (every channel ramps from here)
         self._ramp_t0 = t
         self._ramp_from = self.output.copy()
         self._ramp_waiting = True
