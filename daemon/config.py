@@ -388,9 +388,10 @@ class OutputConfig(Section):
         "long is reported (the others go on); every motor silent, or one answering again, is a device fault "
         "(reported, reconnected: motor mode entered again); 0 = don't check")
     heartbeat_timeout_s: float = Field(
-        1.0, ge=0, le=10, description="odrive: a node out of closed loop this long after enable is a device fault "
-        "(reported, reconnected); a node silent this long, or reporting an axis error, is reported and the others "
-        "go on (every node: a device fault); 0 = don't read heartbeats")
+        1.0, ge=0, le=10, description="odrive: a node out of closed loop this long after it was asked is reported, "
+        "asked again on its own and ramped alone from where it holds; a node silent this long, or reporting an "
+        "axis error, is reported; the others go on (every node: a device fault, reported, reconnected); "
+        "0 = don't read heartbeats")
     host: str = Field("127.0.0.1", description="network sinks: address to send to / bind")
     udp_port: int | None = Field(None, gt=0, lt=65536, description="vmc: UDP port (default 39539)")
     tcp_port: int | None = Field(None, ge=0, lt=65536, description="websocket: TCP port (default 8479; 0 = any free)")

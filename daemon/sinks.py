@@ -543,6 +543,9 @@ class HardwareSink(Sink):
                 self.driver.poll_status(now)
                 return
             self.driver.poll_status(now)
+            back = self.driver.take_rejoined()
+            if back:
+                out = self._rejoin(now, back, out)
             if not self.driver.send(check_wire(out, self.retarget.lo, self.retarget.hi), now):
                 # the link has not sent the last frame yet: this one waits for no stale one, the
                 # next tick sends the newer target. The safety layer stepped all the same, so
@@ -568,6 +571,25 @@ class HardwareSink(Sink):
             self._lost(e, now)
         except (SafetyError, ValueError, OverflowError) as e:  # validated at build; refuse and report
             self._error(e)
+
+    def _rejoin(self, now: float, back: dict[int, float], out: np.ndarray) -> np.ndarray:
+        """Channels the driver drives again after they dropped out alone (an ODrive node back in
+        closed loop on its own: :meth:`Driver.take_rejoined`), each with where it is: the safety
+        layer's output restarts there for them alone, ramped to the target over ramp_s
+        (:meth:`SafetyLayer.rejoin`), the others as they were; this tick sends them where they
+        are (the step before knew nothing of it)."""
+        mask = np.zeros(len(out), dtype=bool)
+        pos = np.full(len(out), np.nan)
+        for k, p in back.items():
+            if 0 <= k < len(out) and np.isfinite(p):
+                mask[k], pos[k] = True, p
+        names = self.retarget.names
+        beyond = mask & ((pos < self.retarget.lo) | (pos > self.retarget.hi))
+        if beyond.any():
+            log.warning("output %s: %s read beyond min..max: the output starts at the limit", self.name,
+                        ", ".join(f"{names[k]} at {pos[k]:g}" for k in np.flatnonzero(beyond)))  # fmt: skip
+        self.safety.rejoin(now, mask, pos)
+        return np.where(mask, self.safety.output, out)
 
     def _skipped_backlog(self, now: float) -> None:
         """A tick not sent for the link's backlog: counted; the first of a run is logged."""

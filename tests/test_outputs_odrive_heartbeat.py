@@ -22,14 +22,20 @@ from outputs_common import channels, make_pose  # noqa: E402
 
 class FakeOdrive:
     """Nodes that take Set_Axis_State (closed loop is refused while an axis error is latched),
-    count Set_Input_Pos frames and send a heartbeat per node on each ``pump``."""
+    count Set_Input_Pos frames (``inputs``: the last ones' positions, turns; an axis in closed loop
+    is at its input at once, ``turns``), answer a Get_Encoder_Estimates remote frame with where
+    the axis is and send a heartbeat per node on each ``pump``."""
 
     def __init__(self, channel: str, nodes, answer=None):
         self.bus = can.Bus(channel, interface="virtual")
         self.state = dict.fromkeys(nodes, odrive.AXIS_STATE_IDLE)
         self.error = dict.fromkeys(nodes, 0)
         self.positions = dict.fromkeys(nodes, 0)
+        self.turns = dict.fromkeys(nodes, 0.0)
+        self.inputs = {n: [] for n in nodes}
+        self.asks = {n: [] for n in nodes}  # the axis states asked of each node
         self.answer = set(nodes if answer is None else answer)
+        self.refuse: set[int] = set()  # nodes that stay idle when asked for closed loop (no error)
 
     def pump(self):
         while (m := self.bus.recv(0)) is not None:
@@ -38,10 +44,17 @@ class FakeOdrive:
                 continue
             if cmd == odrive.SET_AXIS_STATE:
                 want = struct.unpack_from("<I", bytes(m.data))[0]
-                if not (want == odrive.AXIS_STATE_CLOSED_LOOP and self.error[node]):
+                self.asks[node].append(want)
+                if not (want == odrive.AXIS_STATE_CLOSED_LOOP and (self.error[node] or node in self.refuse)):
                     self.state[node] = want
             elif cmd == odrive.SET_INPUT_POS:
                 self.positions[node] += 1
+                self.inputs[node].append(struct.unpack_from("<f", bytes(m.data))[0])
+                if self.state[node] == odrive.AXIS_STATE_CLOSED_LOOP:
+                    self.turns[node] = self.inputs[node][-1]
+            elif cmd == odrive.GET_ENCODER_ESTIMATES and m.is_remote_frame and node in self.answer:
+                fid, data = odrive.encoder_estimates(node, self.turns[node])
+                self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
         for n in sorted(self.answer):
             fid, data = odrive.heartbeat(n, self.error[n], self.state[n])
             self.bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=False))
@@ -176,13 +189,72 @@ def test_a_silent_node_is_reported_the_others_go_on_and_all_silent_is_a_fault(ri
     assert st["connected"] and st["errors"] == 0 and st["commands_sent"] == 150
 
 
-def test_leaving_closed_loop_without_an_error_is_reported(rig):
+def test_a_node_leaving_closed_loop_without_an_error_is_asked_again_alone_and_ramped_alone(rig, caplog):
+    """A node out of closed loop (no axis error) heartbeat_timeout_s after it was asked was a
+    fault that reconnected the whole bus: closed loop asked of every node, every axis ramped
+    from where it was. Now that node is named (device_fault, warned once), asked for closed loop
+    again on its own and sent no target until it is back; then its channel alone is ramped from
+    where its axis holds (its Pos_Estimate), the other node driven on as it was."""
     sink, fake = rig()
+    node, other = sorted(fake.state)
     t = run(sink, fake, 0.0, 1.5)
     assert sink.stats()["errors"] == 0
-    fake.state[1] = odrive.AXIS_STATE_IDLE  # e.g. its own watchdog disarmed it
-    run(sink, fake, t, 0.3)
-    assert "node 1 is in idle, not closed loop" in sink.last_error
+    held = fake.turns[node]
+    fake.state[node] = odrive.AXIS_STATE_IDLE  # e.g. a person idled it (odrivetool)
+    fake.turns[node] = held - 0.05  # it sagged, limp, meanwhile
+    asks = {n: len(a) for n, a in fake.asks.items()}
+    with caplog.at_level("WARNING"):
+        t = run(sink, fake, t, 0.1)  # its idle heartbeat, 1.5 s after closed loop was asked
+    st = sink.stats()
+    assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, sink.last_error
+    assert st["device_fault"].startswith(f"ODrive node {node} is in idle, not closed loop"), st["device_fault"]
+    assert len([r for r in caplog.records if f"node {node} is in idle" in r.getMessage()]) == 1
+    sent_to_node, sent_to_other = fake.positions[node], fake.positions[other]
+    t = run(sink, fake, t, 0.3)  # the ask taken, its closed loop heartbeat, its Pos_Estimate asked for and come
+    st = sink.stats()
+    assert st["reconnects"] == 0 and st["errors"] == 0 and st["device_fault"] == "", sink.last_error
+    assert fake.asks[other][asks[other]:] == []  # not asked again: it went on
+    assert fake.asks[node][asks[node]:] == [odrive.AXIS_STATE_CLOSED_LOOP]
+    assert fake.positions[other] - sent_to_other == 30
+    assert fake.positions[node] - sent_to_node > 0
+    first = fake.inputs[node][sent_to_node]
+    assert first == pytest.approx(held - 0.05, abs=1e-6)  # from where it holds, not its last target
+    t = run(sink, fake, t, 0.3)
+    assert sink.stats()["reconnects"] == 0 and fake.state == dict.fromkeys(fake.state, odrive.AXIS_STATE_CLOSED_LOOP)
+    steps = np.abs(np.diff(fake.inputs[node][sent_to_node:]))
+    assert steps.max() < 0.01  # ramped, no step to the target
+
+
+def test_a_node_that_stays_out_of_closed_loop_is_asked_again_every_timeout_and_said_once(rig, caplog):
+    sink, fake = rig()
+    node, other = sorted(fake.state)
+    t = run(sink, fake, 0.0, 1.5)
+    fake.state[node] = odrive.AXIS_STATE_IDLE
+    fake.refuse.add(node)
+    asks = len(fake.asks[node])
+    with caplog.at_level("WARNING"):
+        t = run(sink, fake, t, 0.1)  # its idle heartbeat: reported, asked again
+        sent_to_node, sent_to_other = fake.positions[node], fake.positions[other]
+        t = run(sink, fake, t, 3.0)
+    st = sink.stats()
+    assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, sink.last_error
+    # at its idle heartbeat, then every heartbeat_timeout_s (1 s), not at every tick
+    assert fake.asks[node][asks:] == [odrive.AXIS_STATE_CLOSED_LOOP] * 3  # (the 4th not yet taken: its pump)
+    assert len([r for r in caplog.records if f"node {node} is in idle" in r.getMessage()]) == 1
+    assert st["device_fault"].startswith(f"ODrive node {node} is in idle") and st["device_faults"] == 1
+    assert fake.positions[node] == sent_to_node and fake.positions[other] - sent_to_other == 300
+    fake.refuse.clear()
+    run(sink, fake, t, 1.5)
+    assert sink.stats()["device_fault"] == "" and fake.positions[node] > sent_to_node
+
+
+def test_every_node_out_of_closed_loop_is_a_fault(rig):
+    sink, fake = rig()
+    t = run(sink, fake, 0.0, 1.5)
+    for n in fake.state:
+        fake.state[n] = odrive.AXIS_STATE_IDLE
+    run(sink, fake, t, 1.2)
+    assert "is in idle, not closed loop" in (sink.last_error or "")
 
 
 def test_e_stop_idles_the_nodes_without_a_state_fault(rig):

@@ -704,6 +704,12 @@ class Driver:
         """Read what the device reported since the last tick; raise DeviceIOError on a fault
         (the sink then reports it and reconnects). ``now``: the sink's clock, seconds."""
 
+    def take_rejoined(self) -> dict[int, float]:
+        """Channels (by number) that dropped out alone and are driven again from the next
+        :meth:`send` on, each with where it is (command units): the sink ramps each from
+        there, the others as they were. Empty for most kinds (an ODrive node: OdriveDriver)."""
+        return {}
+
     def fault_detect_s(self) -> float:
         """How long after a (re)connect :meth:`poll_status` may take to find a fault that was
         there all along (a silent servo, a missing heartbeat): the sink counts a connection
@@ -1302,10 +1308,11 @@ class _CanDriver(Driver):
 class OdriveDriver(_CanDriver):
     """Set_Input_Pos per node, and the nodes' heartbeats read every tick.
 
-    With ``heartbeat_timeout_s`` > 0 a fault is raised (the sink reports it and reconnects, which
-    asks for closed loop again) when a node is not in closed loop ``heartbeat_timeout_s`` after
-    it was asked to be. A node reporting an axis error (then sent nothing), or with no
-    heartbeat for that long, is reported while the others go on (:meth:`_axis_errors`).
+    With ``heartbeat_timeout_s`` > 0 a node not in closed loop ``heartbeat_timeout_s`` after it
+    was asked to be is reported and asked again on its own, then ramped alone from where it
+    holds (:meth:`_out_of_loop`); a node reporting an axis error (then sent nothing), or with no
+    heartbeat for that long, is reported while the others go on (:meth:`_axis_errors`). Every
+    node so is a fault (the sink reports it and reconnects, which asks for closed loop again).
     Errors are never cleared by mocapd: a latched ODrive error needs a person."""
 
     kind = "odrive"
@@ -1322,6 +1329,14 @@ class OdriveDriver(_CanDriver):
         self._idle_resent: dict[int, float] = {}  # node: when IDLE was last sent again to it
         self._held: list = []
         self.nodes = tuple(sorted({int(i) for i in self.index}))  # fixed for the driver's life
+        self._reset_rejoin()
+
+    def _reset_rejoin(self) -> None:
+        # nodes out of closed loop (no axis error) asked for it again on their own (_out_of_loop):
+        # node -> [sink time closed loop was last asked of it, sink time its position was asked
+        # for after its heartbeat said closed loop (None: not yet)]; sent no targets meanwhile
+        self._rejoining: dict[int, list] = {}
+        self.rejoined: dict[int, float] = {}  # node -> where it holds (turns): for take_rejoined
 
     def reply_bps(self, rate_hz):
         """Each node's heartbeat at the firmware's default 100 ms (8 data bytes at most). Other
@@ -1333,8 +1348,10 @@ class OdriveDriver(_CanDriver):
                 for i, v in zip(self.index, commands, strict=True)]
 
     def send(self, commands, now):
-        """Set_Input_Pos to every node but those reported in axis error (:meth:`_axis_errors`)."""
-        skip = {k[1] for k in self.device_faults if k[0] == "axis error"}
+        """Set_Input_Pos to every node but those reported in axis error (:meth:`_axis_errors`)
+        and those asked for closed loop again on their own until they are back
+        (:meth:`_out_of_loop`)."""
+        skip = {k[1] for k in self.device_faults if k[0] == "axis error"} | set(self._rejoining)
         for fid, data, ext in self.frames(commands):
             if odrive.split_id(fid)[0] not in skip:
                 self.link.write(fid, data, ext)
@@ -1352,14 +1369,23 @@ class OdriveDriver(_CanDriver):
         self._seen.clear()
         self._since = None
         self._held = []  # frames read with the encoder estimates, for poll_status
+        self._forget_rejoin()
+
+    def _forget_rejoin(self) -> None:
+        """Every node asked for closed loop (an enable) or for idle (a safe-off): none rejoins alone."""
+        for n in self._rejoining:
+            self.device_faults.pop(("not closed loop", n), None)
+        self._reset_rejoin()
 
     def enable(self):
         self._state(odrive.AXIS_STATE_CLOSED_LOOP)
         self._enabled, self._since = True, None
+        self._forget_rejoin()
 
     def safe_off(self):
         self._state(odrive.AXIS_STATE_IDLE)
         self._enabled = False
+        self._forget_rejoin()
         self._off_at = None  # (sink time: set by the next poll_status)
         self._idle_resent = {}
         self._confirm = self.timeout > 0  # a close before the next poll waits for the heartbeats
@@ -1464,6 +1490,11 @@ class OdriveDriver(_CanDriver):
             if hb is not None and hb.node_id in self.nodes:
                 self.heartbeats[hb.node_id] = hb
                 self._seen[hb.node_id] = now
+            e = None if m.is_extended_id or m.is_remote_frame else odrive.parse_encoder_estimates(
+                m.arbitration_id, bytes(m.data))
+            if e is not None and e[0] in self._rejoining and self._rejoining[e[0]][1] is not None \
+                    and math.isfinite(e[1]):
+                self.rejoined[e[0]] = e[1]  # (asked for after its closed loop: where it holds)
         where = "ODrive node"
         errored: dict[int, str] = {}
         silent: dict[int, str] = {}
@@ -1489,11 +1520,62 @@ class OdriveDriver(_CanDriver):
                 self.device_faults.pop(("axis error", n))
                 cleared.append((n, "axis error cleared"))
                 continue
-            if (self._enabled and hb is not None and hb.axis_state != odrive.AXIS_STATE_CLOSED_LOOP
-                    and now - self._since > self.timeout):
-                raise DeviceIOError(f"{where} {n} is in {hb.state_name}, not closed loop, "
-                                    f"{now - self._since:.2f} s after it was asked")
+            if self._enabled and hb is not None:
+                self._out_of_loop(n, hb, now)
         self._axis_errors(errored, silent, cleared)
+        out = [n for n, r in self._rejoining.items() if r[1] is None]  # (still out of closed loop)
+        if out and len(set(out) | set(errored) | set(silent)) == len(self.nodes):
+            # no node takes closed loop (CAN Simple off, the axis ids): every node faulted, a device fault
+            n = out[0]
+            raise DeviceIOError(f"{where} {n} is in {self.heartbeats[n].state_name}, not closed loop, "
+                                f"{now - self._rejoining[n][0]:.2f} s after it was asked again, and no node "
+                                "is driven")
+
+    def _out_of_loop(self, n: int, hb, now: float) -> None:
+        """Node ``n`` (no axis error, heartbeats coming) not in closed loop ``heartbeat_timeout_s``
+        after it was asked (its own watchdog disarmed it, a person idled it): reported by name
+        (:attr:`device_faults`, warned once) and asked for closed loop again on its own, every
+        ``heartbeat_timeout_s`` until it is, sent no Set_Input_Pos meanwhile. Once its heartbeat
+        says closed loop (it holds where it is) its Pos_Estimate is asked for (a remote frame,
+        not waited for) and, when it comes, :meth:`take_rejoined` hands it to the sink, which
+        ramps that channel alone from there (:meth:`SafetyLayer.rejoin`); the other nodes are
+        driven on (the whole bus was reconnected: closed loop asked of every node, every axis
+        ramped). Every node out of closed loop is a device fault (poll_status)."""
+        key = ("not closed loop", n)
+        r = self._rejoining.get(n)
+        if hb.axis_state == odrive.AXIS_STATE_CLOSED_LOOP:
+            if r is not None and (r[1] is None or now - r[1] > self.timeout):
+                r[1] = now  # (asked again when no estimate came within heartbeat_timeout_s)
+                self.link.write(odrive.arbitration_id(n, odrive.GET_ENCODER_ESTIMATES), b"", remote_dlc=8)
+            return
+        asked = self._since if r is None else r[0]
+        if now - asked <= self.timeout:
+            return
+        if r is None:
+            why = (f"ODrive node {n} is in {hb.state_name}, not closed loop, {now - asked:.2f} s after it was "
+                   "asked, with no axis error: asked again on its own (sent no target until it is back)")
+            self.device_faults[key] = why
+            self.device_fault_reports += 1
+            log.warning("output %s: %s; the other nodes go on", self.cfg.sink_name, why)
+        self._rejoining[n] = [now, None]
+        self.rejoined.pop(n, None)
+        self.link.write(odrive.arbitration_id(n, odrive.SET_AXIS_STATE),
+                        odrive.set_axis_state(odrive.AXIS_STATE_CLOSED_LOOP))
+
+    def take_rejoined(self) -> dict[int, float]:
+        """Channel positions of the nodes back in closed loop on their own since the last call
+        (:meth:`_out_of_loop`): {channel number: where its axis holds, turns}. From the next
+        :meth:`send` on they get their targets again; the sink ramps them from there."""
+        back, self.rejoined = self.rejoined, {}
+        out = {}
+        for n, pos in back.items():
+            if self._rejoining.pop(n, None) is None:
+                continue
+            self.device_faults.pop(("not closed loop", n), None)
+            log.info("output %s: ODrive node %d in closed loop again at %.4f turns: ramped from there",
+                     self.cfg.sink_name, n, pos)
+            out.update({k: pos for k in np.flatnonzero(self.index == n).tolist()})
+        return out
 
     def _axis_errors(self, errored: dict[int, str], silent: dict[int, str],
                      cleared: list[tuple[int, str]]) -> None:
