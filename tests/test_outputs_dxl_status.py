@@ -43,6 +43,10 @@ class FakeServoBus(threading.Thread):
         self.goals = {i: [] for i in self.ids}
         self.present = dict.fromkeys(self.ids, 2048)  # counts: 180 degrees
         self.silent: set[int] = set()
+        # an error in the low bits of the servo's status packets (Protocol 2.0 Error field: 2 =
+        # instruction error, ...): such a status carries no data, its alert bit (7) set all the same
+        # while the servo is in hardware error
+        self.status_error = dict.fromkeys(self.ids, 0)
         self.sync_reads = 0  # of the health register (Present Position reads: position_reads)
         self.position_reads = 0
         self.health_reads: list[tuple[int, int]] = []  # (address, length) of each health read answered
@@ -89,7 +93,10 @@ class FakeServoBus(threading.Thread):
                 if i in self.hw_error and i not in self.silent:
                     alert = dynamixel.ALERT if self.hw_error[i] else 0
                     self.health_reads.append((addr, n))
-                    os.write(self.master, dynamixel.status(i, alert, self.registers(i, addr, n)))
+                    if self.status_error[i]:
+                        os.write(self.master, dynamixel.status(i, alert | self.status_error[i]))
+                    else:
+                        os.write(self.master, dynamixel.status(i, alert, self.registers(i, addr, n)))
 
     def registers(self, i, addr, n):
         """Servo ``i``'s control table bytes ``addr``..``addr + n - 1``: Torque Enable (64) and
@@ -229,6 +236,31 @@ def test_one_servos_hardware_error_is_reported_and_the_others_go_on(bus, caplog)
         t = run(s, t, 1.1)
         assert wait_for(lambda: bus.torque == {1: 1, 2: 1, 3: 1})  # the clear enabled every servo
         assert s.stats()["device_fault"] == "" and s.stats()["device_faults"] == 1
+    finally:
+        s._shutdown(0.1)
+
+
+def test_a_servo_in_hardware_error_answering_with_an_instruction_error_is_reported_in_hardware_error(bus, caplog):
+    """A status packet with an error in its low bits (here an instruction error, no data) and
+    the alert bit (7) set: the alert says the servo is in hardware error whatever the instruction's
+    result (Protocol 2.0). It counted only as a miss: the servo was reported silent after
+    status_misses reads, as if it had not answered, and its hardware error never."""
+    s = sink_on(bus, status_timeout_ms=200.0)
+    try:
+        t = run(s, 0.0, 0.6)
+        bus.overheat(2)
+        bus.status_error[2] = 2  # instruction error
+        with caplog.at_level("WARNING"):
+            t = run(s, t, 1.6)  # three health reads after the fault
+        st = s.stats()
+        assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, s.last_error
+        assert st["device_fault"].startswith("Dynamixel id 2: hardware error"), st["device_fault"]
+        assert "silent" not in st["device_fault"] and "status instruction error" not in st["device_fault"]
+        said = [r.getMessage() for r in caplog.records if "Dynamixel id 2" in r.getMessage()]
+        assert len(said) == 1 and "hardware error" in said[0], said
+        sent = {i: len(g) for i, g in bus.goals.items()}
+        t = run(s, t, 0.5)
+        assert wait_for(lambda: all(len(bus.goals[i]) >= sent[i] + 40 for i in (1, 3)))
     finally:
         s._shutdown(0.1)
 
@@ -572,3 +604,41 @@ def test_the_docs_quote_the_wait_the_code_computes():
     assert said.endswith(f"= {want} waited at most") and "28 ms" not in text
     doc = " ".join(DynamixelDriver.status_wait_s.__doc__.split())
     assert f"= {want} waited at most" in doc and "28 ms" not in doc
+
+
+def test_fault_detect_s_counts_the_health_reads_real_length(monkeypatch):
+    """While the chain's torque is on the health read spans Torque Enable..Hardware Error Status
+    (7 bytes a servo), but fault_detect_s counted a 1-byte read's reply wait: at 57600 baud for 6
+    servos 33.5 ms, the 7-byte read's 42.8 ms, so the sink took a connection for healthy (its
+    back-off reset) before the status_misses reads that find a silent servo could have ended.
+    On the chain's clock: the wait each health read is given, status_misses of them a period
+    apart, fit in fault_detect_s."""
+    ids = [1, 2, 3, 4, 5, 6]
+    bus = WireSpeedServoBus(ids, 57600)
+    cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=57600, channels=channels("dynamixel", 6),
+                       ramp_s=0.1, status_period_s=0.2)
+    s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+    on_the_chains_clock(monkeypatch, bus, s.driver)
+    waits = []
+    try:
+        query = s.driver.link.query
+
+        def timed_query(req, timeout, done):
+            waits.append((req, timeout))
+            return query(req, timeout, done)
+
+        s.driver.link.query = timed_query
+        t = 0.0
+        for _ in range(40):
+            s.submit(make_pose(np.full((24, 3), 0.3)))
+            s._tick(t)
+            bus.sleep(0.01)
+            t += 0.01
+        health = [w for req, w in waits if int.from_bytes(dynamixel.split_packets(req)[0][0][2][:2], "little") != 132]
+        assert health and bus.health_reads and {n for _, n in bus.health_reads} == {7}
+        assert s.driver.fault_detect_s() >= cfg.status_misses * cfg.status_period_s + max(health) - 1e-12
+        assert s.driver.fault_detect_s() == pytest.approx(cfg.status_misses * cfg.status_period_s + max(health))
+    finally:
+        monkeypatch.undo()
+        s._shutdown(0.1)
+        bus.close()

@@ -704,6 +704,12 @@ class Driver:
         """Read what the device reported since the last tick; raise DeviceIOError on a fault
         (the sink then reports it and reconnects). ``now``: the sink's clock, seconds."""
 
+    def take_rejoined(self) -> dict[int, float]:
+        """Channels (by number) that dropped out alone and are driven again from the next
+        :meth:`send` on, each with where it is (command units): the sink ramps each from
+        there, the others as they were. Empty for most kinds (an ODrive node: OdriveDriver)."""
+        return {}
+
     def fault_detect_s(self) -> float:
         """How long after a (re)connect :meth:`poll_status` may take to find a fault that was
         there all along (a silent servo, a missing heartbeat): the sink counts a connection
@@ -786,11 +792,13 @@ class MaestroDriver(Driver):
                              "UART serial mode?): its error register is not known; status_period_s = 0 stops "
                              "asking", self.cfg.sink_name)
 
-    def _await_errors_reply(self) -> None:
+    def _await_errors_reply(self) -> int:
         """A Get Errors whose reply has not been read yet: wait for it (before a position read,
-        whose reply would otherwise begin with its two bytes)."""
+        whose reply would otherwise begin with its two bytes). Returns how many of its bytes
+        are still to come (0: none awaited, or all in and reported): a reply later than the
+        wait comes ahead of the position read's, the Maestro answering in order."""
         if self._errors_asked is None:
-            return
+            return 0
         end = time.monotonic() + 1.5 * 4 * 10 / self.baudrate + REPLY_LATENCY_S
         while len(self._errors_buf) < 2:
             late = time.monotonic() >= end
@@ -800,7 +808,9 @@ class MaestroDriver(Driver):
             time.sleep(0.0002)
         if len(self._errors_buf) >= 2:
             self._errors_reply(self._errors_buf[:2])
-        self._errors_asked, self._errors_buf = None, b""
+            self._errors_asked, self._errors_buf = None, b""
+            return 0
+        return 2 - len(self._errors_buf)
 
     def _errors_reply(self, reply: bytes) -> None:
         """The error register (low byte first; the read cleared it): each set bit by name in
@@ -845,15 +855,35 @@ class MaestroDriver(Driver):
         """Get Position per channel: the pulse the Maestro puts out now (its Set Speed slew
         included), two bytes each, in quarter-us. 0 is no pulses (the factory start-up, or after
         the safe-off): no position. A reply short of two bytes a channel is not used at all
-        (which bytes belong to which channel is then unknown)."""
+        (which bytes belong to which channel is then unknown). A Get Errors reply later than
+        its wait (:meth:`_await_errors_reply`) comes first: its bytes are taken as the error
+        register's, not as a position (they were: the reply shifted by two bytes); a reply as
+        long as the positions alone, with nothing more for :data:`REPLY_LATENCY_S`, is the
+        positions (the late reply never came)."""
         if self.link.loopback:  # no device answers on loop://: a kind without feedback there
             return None
-        self._await_errors_reply()
+        owed = self._await_errors_reply()
+        if owed:  # (one that came just now: before the query drops what came before its request)
+            self._errors_buf += self.link.read_available()
+            owed = max(0, 2 - len(self._errors_buf))
         proto = self.cfg.protocol or "compact"
         ask = b"".join(maestro.get_position(int(c), proto, self.cfg.device_number) for c in self.index)
         n = 2 * len(self.index)
-        wait = 1.5 * (len(ask) + n) * 10 / self.baudrate + REPLY_LATENCY_S
-        reply = self.link.query(ask, wait, lambda b: len(b) >= n)
+        wait = 1.5 * (len(ask) + n + owed) * 10 / self.baudrate + REPLY_LATENCY_S
+        reply = self.link.query(ask, wait, lambda b: len(b) >= n + owed)
+        if self._errors_asked is not None:  # the late Get Errors: settled by this read either way
+            if owed and len(reply) == n:
+                # the late reply never came (its request cut by a safe-off's discard, or it landed
+                # just before the query dropped what came before it), or it did and the
+                # positions' last bytes are later still: a moment more tells
+                end = time.monotonic() + REPLY_LATENCY_S
+                while len(reply) < n + owed and time.monotonic() < end:
+                    reply += self.link.read_available()
+                    time.sleep(0.0002)
+            if len(reply) == n + owed:
+                self._errors_reply((self._errors_buf + reply[:owed])[:2])
+                reply = reply[owed:]
+            self._errors_asked, self._errors_buf = None, b""  # (any other length: no position used)
         out = np.full(len(self.index), np.nan)
         self.limp = np.zeros(len(self.index), dtype=bool)
         # not a byte back: the Maestro takes no command there either (its targets move nothing)
@@ -1072,10 +1102,26 @@ class DynamixelDriver(Driver):
         return max(self.cfg.status_timeout_ms / 1000.0, 1.5 * wire + 5e-3)
 
     def fault_detect_s(self) -> float:
-        """``status_misses`` reads ``status_period_s`` apart, the last one waited out."""
+        """``status_misses`` reads ``status_period_s`` apart, the last one waited out: the health
+        read as it is while the chain's torque is on (:meth:`_health_read`), which it is while
+        the sink counts a connection's clean run (it counted a 1-byte read's wait, shorter)."""
         if self.cfg.status_period_s <= 0:
             return 0.0
-        return self.cfg.status_misses * self.cfg.status_period_s + self.status_wait_s(len(self.index))
+        length = self._health_read(torque_on=True)[1]
+        return self.cfg.status_misses * self.cfg.status_period_s + self.status_wait_s(len(self.index), length)
+
+    def _health_read(self, torque_on: bool) -> tuple[int, int]:
+        """(address, length) of the health read. While the torque is on (or a servo is faulted)
+        it spans Torque Enable to Hardware Error Status (X series 64..70, 7 bytes): a servo whose
+        power dipped restarts with its torque off and no error, limp while its goals were still
+        sent (_torque_lost); one rebooted between an enable and this read reports no error
+        either, and only its torque says whether that enable switched it on
+        (_hardware_error_gone). Off (an e-stop), the one byte: at 57600 baud the span's 6 more
+        bytes a servo cost 6.3 ms of the half-duplex bus a read for 6 servos."""
+        span = self.cfg.hardware_error_address - self.cfg.torque_address + 1
+        if torque_on and 1 < span <= 16:
+            return self.cfg.torque_address, span
+        return self.cfg.hardware_error_address, 1
 
     def poll_status(self, now):
         """Every ``status_period_s``: Sync Read of Hardware Error Status. A servo silent for
@@ -1092,17 +1138,7 @@ class DynamixelDriver(Driver):
             return
         self._next_status = now + period
         ids = self.index.tolist()
-        # while the torque is on (or a servo is faulted) the read spans Torque Enable to Hardware
-        # Error Status (X series 64..70, 7 bytes): a servo whose power dipped restarts with its
-        # torque off and no error, limp while its goals were still sent (_torque_lost); one
-        # rebooted between an enable and this read reports no error either, and only its torque
-        # says whether that enable switched it on (_hardware_error_gone). Off (an e-stop), the
-        # one byte: at 57600 baud the span's 6 more bytes a servo cost 6.3 ms of the
-        # half-duplex bus a read for 6 servos.
-        first, length = self.cfg.hardware_error_address, 1
-        span = self.cfg.hardware_error_address - self.cfg.torque_address + 1
-        if (self._hw_faults or self._torque_on) and 1 < span <= 16:
-            first, length = self.cfg.torque_address, span
+        first, length = self._health_read(bool(self._hw_faults) or self._torque_on)
         # (whatever came late after the last read is stale: dropped, not this read's answer)
         got = self._sync_read(first, length)
         silent: dict[int, str] = {}  # the servos with status_misses reads in a row without a reading
@@ -1110,7 +1146,12 @@ class DynamixelDriver(Driver):
         limp = []  # healthy servos whose torque is off while the chain's is on
         for i in ids:
             err, data = got.get(i, (0, b""))
-            if i not in got or err & 0x7F or len(data) != length:
+            # the alert bit (7 of the status packet's Error field) says the servo is in hardware
+            # error whatever the instruction's result in the low bits (Protocol 2.0): a servo
+            # answering an instruction error (no data) with it is in hardware error, not silent
+            alert = bool(err & dynamixel.ALERT)
+            reading = not err & 0x7F and len(data) == length
+            if i not in got or not (reading or alert):
                 # silent, or a reply that is no reading (an error in its status packet, a CRC
                 # error of a noisy bus among them: one reconnected the whole chain at once): a miss
                 self._misses[i] += 1
@@ -1126,14 +1167,19 @@ class DynamixelDriver(Driver):
                                  "status_period_s = 0 stops these reads)")
                 continue
             if ("silent", i) in self.device_faults:
-                # (one in hardware error before is not enabled by a reconnect: an e-stop clear does)
-                if i in self._hw_faults:
+                # (one in hardware error, before or now, is not enabled by a reconnect: an e-stop
+                # clear does)
+                if i in self._hw_faults or alert:
                     self.device_faults.pop(("silent", i))
                 else:
                     back.append(i)
             self._misses[i] = 0
+            if not reading:  # the alert alone: its bits unread (the instruction failed)
+                prev = self._hw_faults.get(i)
+                self._hardware_error(i, prev[1] if prev and prev[0] == "error" else 0)
+                continue
             hw = data[-1]
-            if hw or err & dynamixel.ALERT:
+            if hw or alert:
                 self._hardware_error(i, hw)
             elif i in self._hw_faults:
                 self._hardware_error_gone(i, bool(data[0]) if length > 1 else None)
@@ -1262,10 +1308,11 @@ class _CanDriver(Driver):
 class OdriveDriver(_CanDriver):
     """Set_Input_Pos per node, and the nodes' heartbeats read every tick.
 
-    With ``heartbeat_timeout_s`` > 0 a fault is raised (the sink reports it and reconnects, which
-    asks for closed loop again) when a node is not in closed loop ``heartbeat_timeout_s`` after
-    it was asked to be. A node reporting an axis error (then sent nothing), or with no
-    heartbeat for that long, is reported while the others go on (:meth:`_axis_errors`).
+    With ``heartbeat_timeout_s`` > 0 a node not in closed loop ``heartbeat_timeout_s`` after it
+    was asked to be is reported and asked again on its own, then ramped alone from where it
+    holds (:meth:`_out_of_loop`); a node reporting an axis error (then sent nothing), or with no
+    heartbeat for that long, is reported while the others go on (:meth:`_axis_errors`). Every
+    node so is a fault (the sink reports it and reconnects, which asks for closed loop again).
     Errors are never cleared by mocapd: a latched ODrive error needs a person."""
 
     kind = "odrive"
@@ -1282,6 +1329,14 @@ class OdriveDriver(_CanDriver):
         self._idle_resent: dict[int, float] = {}  # node: when IDLE was last sent again to it
         self._held: list = []
         self.nodes = tuple(sorted({int(i) for i in self.index}))  # fixed for the driver's life
+        self._reset_rejoin()
+
+    def _reset_rejoin(self) -> None:
+        # nodes out of closed loop (no axis error) asked for it again on their own (_out_of_loop):
+        # node -> [sink time closed loop was last asked of it, sink time its position was asked
+        # for after its heartbeat said closed loop (None: not yet)]; sent no targets meanwhile
+        self._rejoining: dict[int, list] = {}
+        self.rejoined: dict[int, float] = {}  # node -> where it holds (turns): for take_rejoined
 
     def reply_bps(self, rate_hz):
         """Each node's heartbeat at the firmware's default 100 ms (8 data bytes at most). Other
@@ -1293,8 +1348,10 @@ class OdriveDriver(_CanDriver):
                 for i, v in zip(self.index, commands, strict=True)]
 
     def send(self, commands, now):
-        """Set_Input_Pos to every node but those reported in axis error (:meth:`_axis_errors`)."""
-        skip = {k[1] for k in self.device_faults if k[0] == "axis error"}
+        """Set_Input_Pos to every node but those reported in axis error (:meth:`_axis_errors`)
+        and those asked for closed loop again on their own until they are back
+        (:meth:`_out_of_loop`)."""
+        skip = {k[1] for k in self.device_faults if k[0] == "axis error"} | set(self._rejoining)
         for fid, data, ext in self.frames(commands):
             if odrive.split_id(fid)[0] not in skip:
                 self.link.write(fid, data, ext)
@@ -1312,14 +1369,23 @@ class OdriveDriver(_CanDriver):
         self._seen.clear()
         self._since = None
         self._held = []  # frames read with the encoder estimates, for poll_status
+        self._forget_rejoin()
+
+    def _forget_rejoin(self) -> None:
+        """Every node asked for closed loop (an enable) or for idle (a safe-off): none rejoins alone."""
+        for n in self._rejoining:
+            self.device_faults.pop(("not closed loop", n), None)
+        self._reset_rejoin()
 
     def enable(self):
         self._state(odrive.AXIS_STATE_CLOSED_LOOP)
         self._enabled, self._since = True, None
+        self._forget_rejoin()
 
     def safe_off(self):
         self._state(odrive.AXIS_STATE_IDLE)
         self._enabled = False
+        self._forget_rejoin()
         self._off_at = None  # (sink time: set by the next poll_status)
         self._idle_resent = {}
         self._confirm = self.timeout > 0  # a close before the next poll waits for the heartbeats
@@ -1424,6 +1490,11 @@ class OdriveDriver(_CanDriver):
             if hb is not None and hb.node_id in self.nodes:
                 self.heartbeats[hb.node_id] = hb
                 self._seen[hb.node_id] = now
+            e = None if m.is_extended_id or m.is_remote_frame else odrive.parse_encoder_estimates(
+                m.arbitration_id, bytes(m.data))
+            if e is not None and e[0] in self._rejoining and self._rejoining[e[0]][1] is not None \
+                    and math.isfinite(e[1]):
+                self.rejoined[e[0]] = e[1]  # (asked for after its closed loop: where it holds)
         where = "ODrive node"
         errored: dict[int, str] = {}
         silent: dict[int, str] = {}
@@ -1449,11 +1520,62 @@ class OdriveDriver(_CanDriver):
                 self.device_faults.pop(("axis error", n))
                 cleared.append((n, "axis error cleared"))
                 continue
-            if (self._enabled and hb is not None and hb.axis_state != odrive.AXIS_STATE_CLOSED_LOOP
-                    and now - self._since > self.timeout):
-                raise DeviceIOError(f"{where} {n} is in {hb.state_name}, not closed loop, "
-                                    f"{now - self._since:.2f} s after it was asked")
+            if self._enabled and hb is not None:
+                self._out_of_loop(n, hb, now)
         self._axis_errors(errored, silent, cleared)
+        out = [n for n, r in self._rejoining.items() if r[1] is None]  # (still out of closed loop)
+        if out and len(set(out) | set(errored) | set(silent)) == len(self.nodes):
+            # no node takes closed loop (CAN Simple off, the axis ids): every node faulted, a device fault
+            n = out[0]
+            raise DeviceIOError(f"{where} {n} is in {self.heartbeats[n].state_name}, not closed loop, "
+                                f"{now - self._rejoining[n][0]:.2f} s after it was asked again, and no node "
+                                "is driven")
+
+    def _out_of_loop(self, n: int, hb, now: float) -> None:
+        """Node ``n`` (no axis error, heartbeats coming) not in closed loop ``heartbeat_timeout_s``
+        after it was asked (its own watchdog disarmed it, a person idled it): reported by name
+        (:attr:`device_faults`, warned once) and asked for closed loop again on its own, every
+        ``heartbeat_timeout_s`` until it is, sent no Set_Input_Pos meanwhile. Once its heartbeat
+        says closed loop (it holds where it is) its Pos_Estimate is asked for (a remote frame,
+        not waited for) and, when it comes, :meth:`take_rejoined` hands it to the sink, which
+        ramps that channel alone from there (:meth:`SafetyLayer.rejoin`); the other nodes are
+        driven on (the whole bus was reconnected: closed loop asked of every node, every axis
+        ramped). Every node out of closed loop is a device fault (poll_status)."""
+        key = ("not closed loop", n)
+        r = self._rejoining.get(n)
+        if hb.axis_state == odrive.AXIS_STATE_CLOSED_LOOP:
+            if r is not None and (r[1] is None or now - r[1] > self.timeout):
+                r[1] = now  # (asked again when no estimate came within heartbeat_timeout_s)
+                self.link.write(odrive.arbitration_id(n, odrive.GET_ENCODER_ESTIMATES), b"", remote_dlc=8)
+            return
+        asked = self._since if r is None else r[0]
+        if now - asked <= self.timeout:
+            return
+        if r is None:
+            why = (f"ODrive node {n} is in {hb.state_name}, not closed loop, {now - asked:.2f} s after it was "
+                   "asked, with no axis error: asked again on its own (sent no target until it is back)")
+            self.device_faults[key] = why
+            self.device_fault_reports += 1
+            log.warning("output %s: %s; the other nodes go on", self.cfg.sink_name, why)
+        self._rejoining[n] = [now, None]
+        self.rejoined.pop(n, None)
+        self.link.write(odrive.arbitration_id(n, odrive.SET_AXIS_STATE),
+                        odrive.set_axis_state(odrive.AXIS_STATE_CLOSED_LOOP))
+
+    def take_rejoined(self) -> dict[int, float]:
+        """Channel positions of the nodes back in closed loop on their own since the last call
+        (:meth:`_out_of_loop`): {channel number: where its axis holds, turns}. From the next
+        :meth:`send` on they get their targets again; the sink ramps them from there."""
+        back, self.rejoined = self.rejoined, {}
+        out = {}
+        for n, pos in back.items():
+            if self._rejoining.pop(n, None) is None:
+                continue
+            self.device_faults.pop(("not closed loop", n), None)
+            log.info("output %s: ODrive node %d in closed loop again at %.4f turns: ramped from there",
+                     self.cfg.sink_name, n, pos)
+            out.update({k: pos for k in np.flatnonzero(self.index == n).tolist()})
+        return out
 
     def _axis_errors(self, errored: dict[int, str], silent: dict[int, str],
                      cleared: list[tuple[int, str]]) -> None:
