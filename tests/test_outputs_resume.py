@@ -228,6 +228,9 @@ class FakeMaestro(threading.Thread):
         self.errors = 0
         self.error_reads = 0
         self.errors_delay: float | None = 0.0
+        self._timers: list[threading.Timer] = []
+        self._fd_lock = threading.Lock()
+        self._closed = False
         self._halt = threading.Event()
         self.start()
 
@@ -263,13 +266,24 @@ class FakeMaestro(threading.Thread):
                     elif self.errors_delay == 0:
                         os.write(self.master, out)
                     elif self.errors_delay is not None:
-                        threading.Timer(self.errors_delay, os.write, (self.master, out)).start()
+                        t = threading.Timer(self.errors_delay, self._late_write, (out,))
+                        self._timers.append(t)
+                        t.start()
+
+    def _late_write(self, out: bytes) -> None:
+        with self._fd_lock:  # (never into a closed descriptor, which a later test may have reused)
+            if not self._closed:
+                os.write(self.master, out)
 
     def close(self):
         self._halt.set()
         self.join(1)
-        os.close(self.master)
-        os.close(self._slave)
+        for t in self._timers:
+            t.cancel()
+        with self._fd_lock:
+            self._closed = True
+            os.close(self.master)
+            os.close(self._slave)
 
 
 def maestro_sink(port):
