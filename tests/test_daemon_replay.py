@@ -684,24 +684,23 @@ def test_a_realtime_replay_that_falls_behind_says_so(tmp_path, monkeypatch):
     assert "start-up" in dict(summary_rows(run))["throughput"]
 
 
-def test_a_realtime_replay_that_decodes_slower_than_its_rate_keeps_its_timing(tmp_path, monkeypatch):
-    """A decoder at half the recorded rate whose skips are cheap: the replay drops the
-    frames past their time at the source (counted as late drops) and keeps to the recorded
-    timing, its lag bounded, where it had fallen ever further behind."""
+
+def _slow_images_replay(tmp_path, monkeypatch, n: int):
+    """A --realtime replay of ``n`` 100 fps images whose decoding takes two frame periods (a
+    skipped image is not decoded): (run, error)."""
     import time as _time
 
     import cv2
 
     from mocapd.daemon.config import validate_dict
-    from mocapd.daemon.replay import summary_rows
 
     folder = tmp_path / "imgs"
     folder.mkdir()
-    for i in range(60):
+    for i in range(n):
         cv2.imwrite(str(folder / f"f{i:03d}.png"), np.full((24, 32, 3), i * 4, np.uint8))
     imread = cv2.imread
 
-    def slow(p, *a):  # decoding takes two frame periods; a skipped image is not decoded
+    def slow(p, *a):
         _time.sleep(0.02)
         return imread(p, *a)
 
@@ -709,7 +708,15 @@ def test_a_realtime_replay_that_decodes_slower_than_its_rate_keeps_its_timing(tm
     cfg = validate_dict({"cameras": [{"name": "imgs", "kind": "images", "path": str(folder), "fps": 100,
                                       "realtime": True}],
                          "recording": {"enabled": False}, "outputs": []}, "<test>")  # fmt: skip
-    run, err = _in_thread(lambda: run_replay(cfg, fast=False, components=_real_video_components(FakeRig())), 60)
+    return _in_thread(lambda: run_replay(cfg, fast=False, components=_real_video_components(FakeRig())), 60)
+
+def test_a_realtime_replay_that_decodes_slower_than_its_rate_keeps_its_timing(tmp_path, monkeypatch):
+    """A decoder at half the recorded rate whose skips are cheap: the replay drops the
+    frames past their time at the source (counted as late drops) and keeps to the recorded
+    timing, its lag bounded, where it had fallen ever further behind."""
+    from mocapd.daemon.replay import summary_rows
+
+    run, err = _slow_images_replay(tmp_path, monkeypatch, 60)
     assert err is None and 10 <= run.frames <= 45
     late = run.stats["drops"]["late:imgs"]
     assert late >= 60 - run.frames - 5      # the frames not delivered were skipped as late
@@ -724,28 +731,9 @@ def test_a_realtime_replay_that_drops_frames_gives_poses_npz_the_files_rate(tmp_
     """POSES.npz's mocap_framerate came from the median interval of its rows: a realtime replay
     that drops every other frame (its decoder at half the rate) wrote 50 for a 100 fps take. It
     is the pipeline's frame period (the source's own rate) where known."""
-    import time as _time
-
-    import cv2
-
-    from mocapd.daemon.config import validate_dict
     from mocapd.daemon.replay import poses_arrays
 
-    folder = tmp_path / "imgs"
-    folder.mkdir()
-    for i in range(40):
-        cv2.imwrite(str(folder / f"f{i:03d}.png"), np.full((24, 32, 3), i * 4, np.uint8))
-    imread = cv2.imread
-
-    def slow(p, *a):  # decoding takes two frame periods; a skipped image is not decoded
-        _time.sleep(0.02)
-        return imread(p, *a)
-
-    monkeypatch.setattr(cv2, "imread", slow)
-    cfg = validate_dict({"cameras": [{"name": "imgs", "kind": "images", "path": str(folder), "fps": 100,
-                                      "realtime": True}],
-                         "recording": {"enabled": False}, "outputs": []}, "<test>")  # fmt: skip
-    run, err = _in_thread(lambda: run_replay(cfg, fast=False, components=_real_video_components(FakeRig())), 60)
+    run, err = _slow_images_replay(tmp_path, monkeypatch, 40)
     assert err is None and run.stats["drops"]["late:imgs"] >= 5
     ts = np.array([r.timestamp_ns for r in run.results])
     assert np.median(np.diff(ts)) >= 15e6  # (the rows themselves: half the rate or less)
