@@ -24,7 +24,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 # verb -> (module, one-line help)
 VERBS: dict[str, tuple[str, str]] = {
     "run": ("mocapd.daemon.cli_run", "run the capture daemon in the foreground"),
-    "replay": ("mocapd.daemon.cli_replay", "replay videos or an MCAP recording through the pipeline"),
+    "replay": ("mocapd.daemon.cli_replay", "replay videos or an MCAP recording through the pipeline (--poses: play its recorded poses)"),
     "record": ("mocapd.daemon.cli_record", "record cameras to MCAP without fitting"),
     "demo": ("mocapd.daemon.cli_demo", "run the full pipeline on the Pose2Sim demo footage"),
     "calibrate": ("mocapd.calibration.cli", "camera intrinsics, extrinsics and calibration files"),
