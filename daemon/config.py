@@ -390,7 +390,8 @@ class OutputConfig(Section):
     heartbeat_timeout_s: float = Field(
         1.0, ge=0, le=10, description="odrive: a node out of closed loop this long after it was asked is reported, "
         "asked again on its own and ramped alone from where it holds; a node silent this long, or reporting an "
-        "axis error, is reported; the others go on (every node: a device fault, reported, reconnected); "
+        "axis error, is reported, and asked again alone once its heartbeats come back or a person cleared the "
+        "error; the others go on (every node: a device fault, reported, reconnected); "
         "0 = don't read heartbeats")
     host: str = Field("127.0.0.1", description="network sinks: address to send to / bind")
     udp_port: int | None = Field(None, gt=0, lt=65536, description="vmc: UDP port (default 39539)")

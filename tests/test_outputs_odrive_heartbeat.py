@@ -122,8 +122,9 @@ def test_axis_error_of_one_node_is_reported_the_others_go_on_and_it_recovers_onc
     again while the error was latched: the other nodes got almost no command for as long (and
     closed loop asked of them at each reconnect). Now the node is named with its error (the
     sink's device_fault, warned once), the others go on being driven on the same connection,
-    and mocapd still never clears an ODrive error: once a person has, the sink reconnects once,
-    which asks the node for closed loop again and ramps from where each axis is."""
+    and mocapd still never clears an ODrive error: once a person has, that node alone is asked
+    for closed loop again and ramped alone from where its axis holds (the whole bus was
+    reconnected, every axis ramped); the other node is not asked again."""
     sink, fake = rig()
     t = run(sink, fake, 0.0, 0.5)
     node, other = sorted(fake.state)[1], sorted(fake.state)[0]
@@ -140,12 +141,19 @@ def test_axis_error_of_one_node_is_reported_the_others_go_on_and_it_recovers_onc
     assert sink.sent - sent == 300 and fake.positions[other] - taken == 300
     assert fake.positions[node] == to_it  # no targets to a node in error (a person may be at it)
     assert sink.stats()["reconnects"] == 0 and fake.state[node] == odrive.AXIS_STATE_IDLE
+    fake.turns[node] = 0.123  # where the idle axis was left (by hand, by the person)
+    asks_other = len(fake.asks[other])
     fake.error[node] = 0  # a person cleared it
-    t = run(sink, fake, t, 1.0)
+    with caplog.at_level("WARNING"):
+        t = run(sink, fake, t, 1.0)
     st = sink.stats()
-    assert st["connected"] and st["reconnects"] == 1 and st["device_fault"] == "", sink.last_error
-    assert f"ODrive node {node}: axis error cleared" in sink.last_error
-    assert fake.state[node] == odrive.AXIS_STATE_CLOSED_LOOP  # the reconnect asked for closed loop again
+    assert st["connected"] and st["reconnects"] == 0 and st["errors"] == 0, sink.last_error
+    assert st["device_fault"] == ""
+    assert f"ODrive node {node}: axis error cleared: closed loop asked for again on its own" in caplog.text
+    assert fake.state[node] == odrive.AXIS_STATE_CLOSED_LOOP  # asked for closed loop again, alone
+    assert fake.asks[other][asks_other:] == []
+    assert fake.inputs[node][to_it] == pytest.approx(0.123, abs=1e-6)  # from where it holds
+    assert np.abs(np.diff(fake.inputs[node][to_it:])).max() < 0.01  # ramped, no step
     sent = sink.sent
     run(sink, fake, t, 0.5)
     assert sink.sent - sent == 50
@@ -164,8 +172,9 @@ def test_a_silent_node_is_reported_the_others_go_on_and_all_silent_is_a_fault(ri
     """One node of two without heartbeats (its power, its CAN wire) reconnected the whole bus
     every ~1 s for as long as it was silent, closed loop asked of the other and its ramp
     restarted each time: now it is the sink's device_fault (warned once) and the other goes
-    on; when its heartbeats come back (powered again: idle) the sink reconnects once, which
-    asks for closed loop. Every node silent is a fault; heartbeat_timeout_s = 0 reads none."""
+    on; when its heartbeats come back (powered again: idle) that node alone is asked for closed
+    loop and ramped from where it holds, the other not asked again. Every node silent is a
+    fault; heartbeat_timeout_s = 0 reads none."""
     sink, fake = rig(answer=[1])
     with caplog.at_level("WARNING"):
         t = run(sink, fake, 0.0, 2.5)
@@ -176,10 +185,14 @@ def test_a_silent_node_is_reported_the_others_go_on_and_all_silent_is_a_fault(ri
     assert fake.state[1] == odrive.AXIS_STATE_CLOSED_LOOP and fake.positions[1] >= 240
     fake.state[2] = odrive.AXIS_STATE_IDLE  # powered again
     fake.answer.add(2)
-    run(sink, fake, t, 1.0)
+    asks_1 = len(fake.asks[1])
+    with caplog.at_level("WARNING"):
+        run(sink, fake, t, 1.0)
     st = sink.stats()
-    assert st["reconnects"] == 1 and "ODrive node 2: heartbeats again" in sink.last_error, sink.last_error
+    assert st["reconnects"] == 0 and st["errors"] == 0, sink.last_error
+    assert "ODrive node 2: heartbeats again: closed loop asked for again on its own" in caplog.text
     assert st["device_fault"] == "" and fake.state[2] == odrive.AXIS_STATE_CLOSED_LOOP
+    assert fake.asks[1][asks_1:] == []
     sink1, fake1 = rig(answer=[])
     run(sink1, fake1, 0.0, 1.5)
     assert sink1.stats()["errors"] >= 1 and "no heartbeat" in sink1.last_error

@@ -1313,7 +1313,8 @@ class OdriveDriver(_CanDriver):
     holds (:meth:`_out_of_loop`); a node reporting an axis error (then sent nothing), or with no
     heartbeat for that long, is reported while the others go on (:meth:`_axis_errors`). Every
     node so is a fault (the sink reports it and reconnects, which asks for closed loop again).
-    Errors are never cleared by mocapd: a latched ODrive error needs a person."""
+    Errors are never cleared by mocapd: a latched ODrive error needs a person; once cleared (or
+    a silent node's heartbeats back) the node is asked again alone as one out of closed loop."""
 
     kind = "odrive"
 
@@ -1522,7 +1523,7 @@ class OdriveDriver(_CanDriver):
                 continue
             if self._enabled and hb is not None:
                 self._out_of_loop(n, hb, now)
-        self._axis_errors(errored, silent, cleared)
+        self._axis_errors(errored, silent, cleared, now)
         out = [n for n, r in self._rejoining.items() if r[1] is None]  # (still out of closed loop)
         if out and len(set(out) | set(errored) | set(silent)) == len(self.nodes):
             # no node takes closed loop (CAN Simple off, the axis ids): every node faulted, a device fault
@@ -1578,19 +1579,20 @@ class OdriveDriver(_CanDriver):
         return out
 
     def _axis_errors(self, errored: dict[int, str], silent: dict[int, str],
-                     cleared: list[tuple[int, str]]) -> None:
+                     cleared: list[tuple[int, str]], now: float) -> None:
         """Nodes reporting an axis error (the ODrive has idled the axis itself): each reported in
         :attr:`device_faults` (warned once per error) while the others go on being driven (one
         node's error reconnected the whole bus, again and again while it was latched, the other
         nodes almost uncommanded meanwhile); every node in error is a device fault. A node in
         error is sent no Set_Input_Pos (:meth:`send`): a person at it (odrivetool over USB)
         who clears the error and asks for closed loop gets no stream of targets from elsewhere.
-        mocapd never clears an ODrive error: one a person has cleared is a device fault, so the
-        reconnect asks it for closed loop again, ramped from where each axis is (under an
-        e-stop the clear's enable does that). A node silent for ``heartbeat_timeout_s`` is
+        mocapd never clears an ODrive error: once a person has, that node alone is asked for
+        closed loop again and ramped alone from where its axis holds, as a node out of closed
+        loop is (:meth:`_out_of_loop`; the whole bus was reconnected, every axis ramped; under
+        an e-stop the clear's enable does it). A node silent for ``heartbeat_timeout_s`` is
         reported the same way (still sent its targets), and when its heartbeats come back (its
-        power back: idle) the sink reconnects the same way. Every node silent or in error is a
-        device fault."""
+        power back: idle) it is asked again alone the same way. Every node silent or in error
+        is a device fault."""
         if errored or silent:
             if len(set(errored) | set(silent)) == len(self.nodes):
                 raise DeviceIOError(next(iter({**silent, **errored}.values())))
@@ -1602,9 +1604,14 @@ class OdriveDriver(_CanDriver):
                     self.device_faults[(key, n)] = why
                     self.device_fault_reports += 1
                     log.warning("output %s: %s; the other nodes go on", self.cfg.sink_name, why)
-        if cleared and self._enabled:
-            n, what = cleared[0]
-            raise DeviceIOError(f"ODrive node {n}: {what}: closed loop is asked for again")
+        if self._enabled:
+            for n, what in cleared:
+                log.warning("output %s: ODrive node %d: %s: closed loop asked for again on its own (the other "
+                            "nodes go on; ramped alone from where it holds)", self.cfg.sink_name, n, what)
+                self._rejoining[n] = [now, None]
+                self.rejoined.pop(n, None)
+                self.link.write(odrive.arbitration_id(n, odrive.SET_AXIS_STATE),
+                                odrive.set_axis_state(odrive.AXIS_STATE_CLOSED_LOOP))
 
 
 class CubemarsDriver(_CanDriver):
