@@ -611,6 +611,15 @@ class Driver:
         self.device_faults: dict = {}
         self.device_fault_reports = 0
 
+    def _report_device(self, key, why: str, others: str) -> None:
+        """Device part ``key`` is in fault ``why`` while the link goes on: in :attr:`device_faults`,
+        counted and warned once per fault text (the caller skips a repeat it words anew)."""
+        if self.device_faults.get(key) == why:
+            return
+        self.device_faults[key] = why
+        self.device_fault_reports += 1
+        log.warning("output %s: %s; the other %s go on", self.cfg.sink_name, why, others)
+
     def validate(self) -> None:
         """Encode min, neutral and max once: limits the wire cannot carry (or would not take as a
         position: :func:`~mocapd.daemon.config.command_range`) are a ConfigError now, not later."""
@@ -1213,10 +1222,8 @@ class DynamixelDriver(Driver):
             i, why = next(iter(silent.items()))
             raise DeviceIOError(f"no servo answered {self._misses[i]} status reads in a row ({why})")
         for i, why in silent.items():
-            if ("silent", i) not in self.device_faults:
-                self.device_faults[("silent", i)] = why
-                self.device_fault_reports += 1
-                log.warning("output %s: %s; the other servos go on", self.cfg.sink_name, why)
+            if ("silent", i) not in self.device_faults:  # (its message counts the reads: warned once)
+                self._report_device(("silent", i), why, "servos")
         for i in back:
             self.device_faults.pop(("silent", i), None)
         if back:
@@ -1233,11 +1240,9 @@ class DynamixelDriver(Driver):
             return
         self._hw_faults[i] = ("error", hw)
         what = dynamixel.describe_hardware_error(hw) if hw else "alert bit set"
-        self.device_faults[i] = (f"Dynamixel id {i}: hardware error ({what}): its torque is off (the servo's own "
-                                 "protection) until it is rebooted (its power) and enabled again (mocapd estop; "
-                                 "mocapd estop --clear)")
-        self.device_fault_reports += 1
-        log.warning("output %s: %s; the other servos go on", self.cfg.sink_name, self.device_faults[i])
+        self._report_device(i, f"Dynamixel id {i}: hardware error ({what}): its torque is off (the servo's own "
+                               "protection) until it is rebooted (its power) and enabled again (mocapd estop; "
+                               "mocapd estop --clear)", "servos")
 
     def _hardware_error_gone(self, i: int, torque: bool | None = None) -> None:
         """Servo ``i``, in hardware error before, reports none now. An enable since (an e-stop
@@ -1555,9 +1560,7 @@ class OdriveDriver(_CanDriver):
         if r is None:
             why = (f"ODrive node {n} is in {hb.state_name}, not closed loop, {now - asked:.2f} s after it was "
                    "asked, with no axis error: asked again on its own (sent no target until it is back)")
-            self.device_faults[key] = why
-            self.device_fault_reports += 1
-            log.warning("output %s: %s; the other nodes go on", self.cfg.sink_name, why)
+            self._report_device(key, why, "nodes")
         self._rejoining[n] = [now, None]
         self.rejoined.pop(n, None)
         self.link.write(odrive.arbitration_id(n, odrive.SET_AXIS_STATE),
@@ -1600,10 +1603,7 @@ class OdriveDriver(_CanDriver):
             for n, why in found.items():
                 if key == "silent" and ("silent", n) in self.device_faults:
                     continue  # (its message counts the seconds: warned once)
-                if self.device_faults.get((key, n)) != why:
-                    self.device_faults[(key, n)] = why
-                    self.device_fault_reports += 1
-                    log.warning("output %s: %s; the other nodes go on", self.cfg.sink_name, why)
+                self._report_device((key, n), why, "nodes")
         if self._enabled:
             for n, what in cleared:
                 log.warning("output %s: ODrive node %d: %s: closed loop asked for again on its own (the other "
@@ -1683,10 +1683,8 @@ class CubemarsDriver(_CanDriver):
         if len(silent) == len(self.ids):
             raise DeviceIOError(next(iter(silent.values())))
         for i, why in silent.items():
-            if ("silent", i) not in self.device_faults:
-                self.device_faults[("silent", i)] = why
-                self.device_fault_reports += 1
-                log.warning("output %s: %s; the other motors go on", self.cfg.sink_name, why)
+            if ("silent", i) not in self.device_faults:  # (its message counts the seconds: warned once)
+                self._report_device(("silent", i), why, "motors")
         for i in back:
             self.device_faults.pop(("silent", i), None)
         if back:
