@@ -945,18 +945,14 @@ def test_a_live_recording_of_file_cameras_starts_at_their_timelines_epoch(tmp_pa
     (frame time = epoch + file time + ``time_offset_ms``), the rig's time 0 there, as
     ``mocapd record`` of files takes it. The recording started at the first message instead:
     both videos 5 ms on replayed at 0, not at their 5 ms."""
-    import cv2
+    from camera_fakes import write_video
 
     from mocapd.drivers.cameras import open_camera
     from mocapd.drivers.recording import McapRecorder, read_recording
 
     cams = []
     for n in ("cam0", "cam1"):
-        p = tmp_path / f"{n}.avi"
-        w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (64, 48))
-        for i in range(6):
-            w.write(np.full((48, 64, 3), 10 * i, np.uint8))
-        w.release()
+        p = write_video(tmp_path / f"{n}.avi", (np.full((48, 64, 3), 10 * i, np.uint8) for i in range(6)), 20.0)
         cams.append({"name": n, "kind": "video", "path": str(p), "time_offset_ms": 5.0})
     made = []
 
