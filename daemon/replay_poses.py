@@ -125,8 +125,7 @@ def run_pose_replay(cfg: Config, path: str | Path, topic: str, *, realtime: bool
         s.lossless = not paced  # the file sinks keep every pose (as replay --fast)
         if hasattr(s, "body_gender"):
             s.body_gender = gender
-    holder = SimpleNamespace(estop_latch=None)
-    usr1 = _EstopOnSigusr1(holder)
+    usr1 = _EstopOnSigusr1(SimpleNamespace(estop_latch=None))  # (no pipeline: the latch comes from ctl.made)
     ctl = _ReplayControl(usr1)
     hardware = [o.sink_name for o in outputs if o.kind in HARDWARE_KINDS]
     stop = stop if stop is not None else threading.Event()
@@ -141,9 +140,8 @@ def run_pose_replay(cfg: Config, path: str | Path, topic: str, *, realtime: bool
             ctl.served = True
         fanout = ctl.made(comp.make_fanout(sinks))
         fanout.start()
-        holder.estop_latch = getattr(fanout, "latch", None)
         usr1.started()
-        latch = holder.estop_latch
+        latch = getattr(fanout, "latch", None)  # (ctl.made gave it to usr1 too)
         for p in poses:
             if paced:
                 while (wait := (p.timestamp_ns - first_ns) * 1e-9 - (time.perf_counter() - t0)) > 0:
