@@ -427,8 +427,9 @@ class BodyModel:
 
     def _chunked(self, f, per_frame: int, poses, betas, trans, scale):
         """``f(poses, betas, trans, scale)`` over slices of the frames, each ~_CHUNK values of
-        ``per_frame`` per frame, into one (T, ...) result: the temporaries of a long sequence
-        stay those of a chunk (None when one chunk holds them all: ``f`` is called as is)."""
+        ``per_frame`` per frame, into one (T, ...) result (a tuple of them when ``f`` returns a
+        tuple): the temporaries of a long sequence stay those of a chunk (None when one chunk
+        holds them all: ``f`` is called as is)."""
         n = max(1, _CHUNK // max(per_frame, 1))
         if np.size(poses) <= n * N_JOINTS * 3:  # one chunk (a frame's call): poses checked once, by f
             return None
@@ -440,10 +441,12 @@ class BodyModel:
         for i in range(0, T, n):
             k = slice(i, i + n)
             r = f(p[k], b[k] if b.ndim == 2 else b, None if t is None else t[k], None if s is None else s[k])
+            parts = r if isinstance(r, tuple) else (r,)  # (several results: each one (T, ...))
             if out is None:
-                out = np.empty((T,) + r.shape[1:])
-            out[k] = r
-        return out
+                out = tuple(np.empty((T,) + a.shape[1:], a.dtype) for a in parts)
+            for o, a in zip(out, parts, strict=True):
+                o[k] = a
+        return out if isinstance(r, tuple) else out[0]
 
     def vertices(self, poses, betas=None, trans=None, scale=None) -> np.ndarray:
         """Skinned vertices (T, V, 3) — the full LBS pass."""
@@ -468,13 +471,30 @@ class BodyModel:
 
     def keypoints(self, poses, betas=None, trans=None, scale=None) -> np.ndarray:
         """Posed keypoints (T, 26, 3) == kp_regressor @ vertices(...), in O(joints)."""
-        pairs = self.kp_pairs.c.size * (9 if self.posedirs is None else 3 * _N_POSE_FEAT)  # G[:, j] or p_posedirs
-        out = self._chunked(self.keypoints, pairs, poses, betas, trans, scale)
+        out = self._chunked(self.keypoints, self._kp_per_frame(), poses, betas, trans, scale)
         if out is not None:
             return out
         T, b, R, J, G, P = self._prepare(poses, betas)
         return self.keypoints_from_fk(G, P, J, b, R if self.posedirs is not None else None,
                                       trans=trans, scale=scale)  # fmt: skip
+
+    def _kp_per_frame(self) -> int:
+        """keypoints' largest per-frame temporary (values): G[:, j] of each pair, or p_posedirs."""
+        return self.kp_pairs.c.size * (9 if self.posedirs is None else 3 * _N_POSE_FEAT)
+
+    def joints_and_keypoints(self, poses, betas=None, trans=None, scale=None):
+        """-> (joints (T, 24, 3), keypoints (T, 26, 3), rotations_finite (T,) bool) from one
+        forward pass, in keypoints' chunks of frames: the same numbers as :meth:`joints` and
+        :meth:`keypoints` give, without running the rotations and forward kinematics twice.
+        rotations_finite: every local rotation of the frame is finite (finite poses whose
+        angle is past float64 make none: NaN)."""
+        out = self._chunked(self.joints_and_keypoints, self._kp_per_frame(), poses, betas, trans, scale)
+        if out is not None:
+            return out
+        T, b, R, J, G, P = self._prepare(poses, betas)
+        t, s = self._trans_scale(T, trans, scale)
+        K = self.keypoints_from_fk(G, P, J, b, R if self.posedirs is not None else None, trans=trans, scale=scale)
+        return self._place(P, t, s), K, np.isfinite(R).all(axis=(1, 2, 3))
 
     def keypoints_from_fk(self, G, P, J, betas, rotmats=None, trans=None, scale=None):
         """Keypoints (T, 26, 3) from forward-kinematics results.

@@ -115,6 +115,40 @@ def test_load_smpl_npz(tmp_path, smpl_arrays):
     np.testing.assert_allclose(kp, np.einsum("kv,tvc->tkc", m.kp_regressor, v), atol=1e-9)
 
 
+@pytest.mark.parametrize("which", ["smpl", "open"])
+def test_joints_and_keypoints_are_joints_and_keypoints_bit_for_bit(tmp_path, smpl_arrays, which):
+    """One forward pass for both (what npz_poses uses): the same bytes as joints() and
+    keypoints() called apart, with posedirs (an SMPL file) and without (the open body), over
+    one chunk of frames and over several (the last one short), per-frame betas, trans and
+    scale; and its rotations' finite mask is a Rodrigues of the poses' own."""
+    from mocapd.fitting import body_model as bm
+    from mocapd.fitting.rotations import rotvec_to_rotmat
+
+    if which == "smpl":
+        np.savez(tmp_path / "SMPL_NEUTRAL.npz", **smpl_arrays)
+        m = load_body_model(tmp_path / "SMPL_NEUTRAL.npz")
+        assert m.posedirs is not None
+    else:
+        m = load_body_model("open")
+    n = bm._CHUNK // m._kp_per_frame()  # frames in one chunk
+    rng = np.random.default_rng(7)
+    for T in (3, 2 * n + n // 3):
+        poses = rng.normal(scale=0.4, size=(T, 72))
+        poses[1, 30:33] = 1e200  # l_foot's: finite, but no rotation (a leaf: the joints stay finite)
+        betas = rng.normal(scale=0.8, size=(T, m.n_betas))
+        trans, scale = rng.normal(size=(T, 3)), rng.uniform(0.8, 1.2, T)
+        for b, t, s in ((betas, trans, scale), (betas[0], None, 1.1), (None, trans[0], None)):
+            with np.errstate(over="ignore", invalid="ignore"):
+                J, K, finite = m.joints_and_keypoints(poses, b, t, s)
+                J1, K1 = m.joints(poses, b, t, s), m.keypoints(poses, b, t, s)
+                want = np.isfinite(rotvec_to_rotmat(poses.reshape(-1, 24, 3))).all(axis=(1, 2, 3))
+            assert J.shape == (T, 24, 3) and K.shape == (T, 26, 3) and finite.dtype == bool
+            assert J.tobytes() == J1.tobytes() and K.tobytes() == K1.tobytes(), (which, T)
+            np.testing.assert_array_equal(finite, want)
+            assert not finite[1] and finite[0] and finite[2:].all()
+            assert np.isfinite(J[:2]).all()  # (what only the rotations' mask says)
+
+
 def test_load_smpl_pkl_without_chumpy(tmp_path, smpl_arrays):
     path = tmp_path / "basicModel_neutral_lbs_10_207_0_v1.0.0.pkl"
     _write_pkl(path, smpl_arrays)
