@@ -5,8 +5,9 @@
 A synthetic SMPL npz per T: ``poses`` (T, 72) small random angles (0.2 rad), ``trans``,
 one ``betas`` row, ``mocap_framerate`` 60 (up "auto": y, no turn). Times are wall-clock
 seconds, best of ``--repeat``: ``npz_poses`` in total, and its forward-kinematics part on
-the same arrays: ``body.joints``, ``body.keypoints`` and the rotations' finite check
-(``rotvec_to_rotmat`` over all poses) as npz_poses calls them.
+the same arrays: ``body.joints_and_keypoints`` (one pass: what npz_poses calls), and the
+three it replaces, called apart: ``body.joints``, ``body.keypoints`` and the rotations'
+finite check (``rotvec_to_rotmat`` over all poses), with their sum.
 """
 
 from __future__ import annotations
@@ -47,7 +48,8 @@ def measure(body, T: int, tmp: Path, rng, repeat: int) -> dict:
          "joints": best(lambda: body.joints(poses, B, trans, S), repeat),
          "keypoints": best(lambda: body.keypoints(poses, B, trans, S), repeat),
          "rot": best(lambda: np.isfinite(rotvec_to_rotmat(poses.reshape(-1, 24, 3))).all(axis=(1, 2, 3)), repeat)}
-    r["fk"] = r["joints"] + r["keypoints"] + r["rot"]
+    r["apart"] = r["joints"] + r["keypoints"] + r["rot"]
+    r["fk"] = best(lambda: body.joints_and_keypoints(poses, B, trans, S), repeat)
     return r
 
 
@@ -62,13 +64,14 @@ def main(argv=None) -> int:
     body = load_body_model(args.body)
     rng = np.random.default_rng(0)
     print(f"npz_poses on the {args.body} body, best of {args.repeat}, seconds")
-    print(f"| {'T':>6} | {'npz_poses':>9} | {'joints':>7} | {'keypoints':>9} | {'rot check':>9} | {'FK part':>7} |")
-    print(f"|{'-' * 8}|{'-' * 11}|{'-' * 9}|{'-' * 11}|{'-' * 11}|{'-' * 9}|")
+    print(f"| {'T':>6} | {'npz_poses':>9} | {'joints_and_keypoints':>20} | {'joints':>7} | {'keypoints':>9} "
+          f"| {'rot check':>9} | {'apart':>7} |")
+    print(f"|{'-' * 8}|{'-' * 11}|{'-' * 22}|{'-' * 9}|{'-' * 11}|{'-' * 11}|{'-' * 9}|")
     with tempfile.TemporaryDirectory() as tmp:
         for T in args.frames:
             r = measure(body, T, Path(tmp), rng, args.repeat)
-            print(f"| {T:>6} | {r['total']:9.3f} | {r['joints']:7.3f} | {r['keypoints']:9.3f} | {r['rot']:9.3f} "
-                  f"| {r['fk']:7.3f} |")
+            print(f"| {T:>6} | {r['total']:9.3f} | {r['fk']:20.3f} | {r['joints']:7.3f} | {r['keypoints']:9.3f} "
+                  f"| {r['rot']:9.3f} | {r['apart']:7.3f} |")
     return 0
 
 

@@ -345,12 +345,9 @@ def npz_poses(path: str | Path, body, *, body_path: str = "open", fps: float | N
             Tr = Tr @ C.T + S[:, None] * (J0 @ (C - np.eye(3)).T)
             keep = np.isfinite(R0).all(axis=(1, 2)) & np.isfinite(P).all(1) & np.isfinite(Tr).all(1)
             idx, P, Tr, S, Bt = idx[keep], P[keep], Tr[keep], S[keep], Bt[keep]
-        if idx.size:
-            J = body.joints(P, Bt, Tr, S)
-            K = body.keypoints(P, Bt, Tr, S)
+        if idx.size:  # (one forward pass; turns: an angle past float64 makes no rotation)
+            J, K, turns = body.joints_and_keypoints(P, Bt, Tr, S)
     if idx.size:
-        with np.errstate(over="ignore", invalid="ignore"):  # (an angle past float64 makes no rotation)
-            turns = np.isfinite(rotvec_to_rotmat(P.reshape(-1, 24, 3))).all(axis=(1, 2, 3))
         placed = np.isfinite(J).all(axis=(1, 2)) & np.isfinite(K).all(axis=(1, 2)) & turns
         for n, i in enumerate(idx):
             if not placed[n]:
