@@ -65,7 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mocapd.daemon.errors import MocapError
+from mocapd.daemon.errors import ConfigError, MocapError
 
 log = logging.getLogger("mocapd.replay")
 
@@ -75,6 +75,16 @@ LAYOUTS = {72: "SMPL", 156: "SMPL+H", 165: "SMPL-X"}
 #: :func:`mocapd.calibration.formats.world_to_y_up`)
 UP_AXES = ("y", "z", "-y", "-z", "x", "-x")
 UP_CHOICES = ("auto", *UP_AXES)
+
+
+def up_axis(up: str) -> str:
+    """``--up`` as one of :data:`UP_CHOICES` (any case, spaces around, ``+z`` for ``z``);
+    ConfigError otherwise (the check every caller of :func:`npz_poses` goes through)."""
+    u = str(up).strip().lower()
+    u = u[1:] if u.startswith("+") else u  # (+z: z)
+    if u not in UP_CHOICES:
+        raise ConfigError(f"--up {up}: not an axis (one of {', '.join(UP_CHOICES)}: the file's up axis)")
+    return u
 
 
 def up_turn(up: str) -> np.ndarray:
@@ -285,13 +295,13 @@ def npz_poses(path: str | Path, body, *, body_path: str = "open", fps: float | N
               up: str = "auto") -> PoseFile:
     """The poses of the npz ``path`` for the body model ``body`` (loaded from ``body_path``,
     the config's ``fitting.body``): see the module docstring. MocapError names the file and
-    the key (and its shape) of what is wrong."""
+    the key (and its shape) of what is wrong; ConfigError an ``up`` that is no axis
+    (:func:`up_axis`)."""
     from mocapd.fitting.rotations import rotmat_to_rotvec, rotvec_to_rotmat
     from mocapd.fitting.types import TRACKING_STATES, BodyPose
 
     path = Path(path)
-    if up not in UP_CHOICES:
-        raise MocapError(f"--up {up!r}: one of {', '.join(UP_CHOICES)} (the file's up axis)")
+    up = up_axis(up)
     d = _load(path)
     poses, layout = _poses72(d, path)
     T = poses.shape[0]

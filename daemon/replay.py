@@ -1030,14 +1030,7 @@ def _main_poses(args, base: Config | None) -> int:
         raise ConfigError(f"{src}: no such file")
     with open(src, "rb") as f:
         mcap = f.read(len(MAGIC)) == MAGIC
-    fps, up = getattr(args, "fps", None), getattr(args, "up", None)
-    if up is not None:
-        from mocapd.daemon.pose_npz import UP_CHOICES
-
-        up = up.strip().lower()
-        up = up[1:] if up.startswith("+") else up  # (+z: z)
-        if up not in UP_CHOICES:
-            raise ConfigError(f"--up {args.up}: not an axis (one of {', '.join(UP_CHOICES)})")
+    fps, up = getattr(args, "fps", None), getattr(args, "up", None)  # (--up: checked by npz_poses, up_axis)
     if mcap:
         if topic is None:
             raise ConfigError(f"--poses: {src} is an MCAP recording: name the topic of its poses "
@@ -1070,7 +1063,7 @@ def _main_poses(args, base: Config | None) -> int:
                           else "") + " and no --out-poses is given: the poses would go nowhere")
     with _Stop("writing what was played", log) as st:
         run = run_pose_replay(cfg, src, topic, realtime=args.realtime, max_frames=args.max_frames, stop=st.event,
-                              fps=fps, up=up or "auto")
+                              fps=fps, up="auto" if up is None else up)
     if not run.results:
         raise MocapError(f"{src}: no pose" + (f" on {topic}" if topic else "") + " was played")
     if args.out_poses is not None:

@@ -244,6 +244,23 @@ def test_up_can_be_given_and_a_body_lying_down_is_named(tmp_path, caplog):
     np.testing.assert_array_equal(np.load(out2)["poses"], np.load(out)["poses"])
 
 
+def test_up_is_checked_once_by_npz_poses_for_every_caller(tmp_path, body):
+    """The CLI, run_pose_replay and npz_poses itself: one check, one message; +Z is z."""
+    from mocapd.daemon.errors import ConfigError
+    from mocapd.daemon.pose_npz import npz_poses
+    from mocapd.daemon.replay_poses import run_pose_replay
+
+    src = tmp_path / "walk_poses.npz"
+    _smplh_file(src)
+    with pytest.raises(ConfigError, match=r"^--up w: not an axis \(one of auto, y, z, -y, -z, x, -x"):
+        npz_poses(src, body, up="w")
+    with pytest.raises(ConfigError, match=r"^--up W : not an axis"):
+        run_pose_replay(load_config(_config(tmp_path, "")), src, None, up="W ")
+    a, b = npz_poses(src, body, up=" +Z"), npz_poses(src, body, up="z")
+    assert a.up == b.up == "z"
+    np.testing.assert_array_equal([p.joints_m for p in a.poses], [p.joints_m for p in b.poses])
+
+
 def test_a_take_of_the_open_body_on_an_smpl_body_gets_no_open_betas(tmp_path, take, caplog):
     """A take fitted with the open body (its amass npz) played with an SMPL file as the body:
     the open body's betas were put on SMPL's shape space as they were, silently (both 10, both
