@@ -2598,9 +2598,8 @@ class Pipeline:
         body = self._body
         if body is None:
             return dataclasses.replace(pose, pose_aa=aa, trans_m=trans, scale=scale)
-        joints = body.joints(aa.ravel()[None], pose.betas, trans[None], scale)[0]
-        kps = body.keypoints(aa.ravel()[None], pose.betas, trans[None], scale)[0]
-        return dataclasses.replace(pose, pose_aa=aa, trans_m=trans, scale=scale, joints_m=joints, keypoints_m=kps)
+        joints, kps, _ = body.joints_and_keypoints(aa.ravel()[None], pose.betas, trans[None], scale)
+        return dataclasses.replace(pose, pose_aa=aa, trans_m=trans, scale=scale, joints_m=joints[0], keypoints_m=kps[0])
 
     # -- control ----------------------------------------------------------
     def estop(self, latched: bool = True, reason: str = "estop") -> None:

@@ -548,6 +548,8 @@ def test_pose_filter_smooths_and_keeps_joints_consistent():
     assert filt.pose_aa[0, 0] < raw.pose_aa[0, 0]  # the ramping root angle lags when filtered
     j = body.joints(filt.pose_aa.reshape(1, 72), filt.betas, filt.trans_m[None], filt.scale)[0]
     assert np.allclose(j, filt.joints_m)
+    k = body.keypoints(filt.pose_aa.reshape(1, 72), filt.betas, filt.trans_m[None], filt.scale)[0]
+    assert np.allclose(k, filt.keypoints_m)  # (the keypoints the sinks get are the filtered pose's too)
 
 
 def test_pose_filter_keeps_a_root_near_pi_upright():
