@@ -149,6 +149,31 @@ def test_joints_and_keypoints_are_joints_and_keypoints_bit_for_bit(tmp_path, smp
             assert np.isfinite(J[:2]).all()  # (what only the rotations' mask says)
 
 
+def test_a_refine_job_s_poses_carry_the_joints_and_keypoints_of_each_refined_frame(tmp_path, smpl_arrays):
+    """refined_poses (the refine job's BodyPose per frame, what its npz, BVH and MCAP topic
+    get) places every frame in one forward pass: each frame's joints and keypoints are what
+    joints() and keypoints() give for its own refined pose, translation, betas and scale."""
+    from types import SimpleNamespace
+
+    from mocapd.fitting.anerf.job import refined_poses
+
+    np.savez(tmp_path / "SMPL_NEUTRAL.npz", **smpl_arrays)
+    m = load_body_model(tmp_path / "SMPL_NEUTRAL.npz")
+    rng = np.random.default_rng(3)
+    T = 4
+    refined = {"pose_aa": rng.normal(scale=0.3, size=(T, 24, 3)), "trans": rng.normal(size=(T, 3))}
+    scene = SimpleNamespace(meta={"frame": "world", "seqs": [5, 6, 7, 8]}, n_frames=T,
+                            betas=rng.normal(scale=0.8, size=(T, 10)), scale=rng.uniform(0.9, 1.1, T),
+                            timestamps_ns=np.arange(T) * 16_666_667)
+    out = refined_poses(scene, refined, m)
+    assert [p.seq for p in out] == [5, 6, 7, 8]
+    for f, p in enumerate(out):
+        args = (refined["pose_aa"][f].reshape(1, 72), scene.betas[f], refined["trans"][f][None], scene.scale[f])
+        np.testing.assert_allclose(p.joints_m, m.joints(*args)[0], atol=1e-12)
+        np.testing.assert_allclose(p.keypoints_m, m.keypoints(*args)[0], atol=1e-12)
+        assert p.scale == scene.scale[f] and np.array_equal(p.betas, scene.betas[f])
+
+
 def test_load_smpl_pkl_without_chumpy(tmp_path, smpl_arrays):
     path = tmp_path / "basicModel_neutral_lbs_10_207_0_v1.0.0.pkl"
     _write_pkl(path, smpl_arrays)

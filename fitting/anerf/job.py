@@ -309,16 +309,16 @@ def refined_poses(scene: RefineScene, refined: dict, body=None) -> list:
     out = []
     frame = scene.meta.get("frame", "world")
     seqs = scene.meta.get("seqs") or list(range(scene.n_frames))
-    for f in range(scene.n_frames):
+    T = scene.n_frames
+    if body is not None:  # (every frame in one forward pass, each with its own betas and scale)
+        J, K, _ = body.joints_and_keypoints(np.reshape(refined["pose_aa"][:T], (T, 72)), scene.betas[:T],
+                                            refined["trans"][:T], np.asarray(scene.scale[:T], dtype=np.float64))
+    else:
+        J, K = refined["joints"], np.full((T, 26, 3), np.nan)
+    for f in range(T):
         aa, tr, b, s = refined["pose_aa"][f], refined["trans"][f], scene.betas[f], float(scene.scale[f])
-        if body is not None:
-            joints = body.joints(aa.reshape(72), b, tr[None], s)[0]
-            kps = body.keypoints(aa.reshape(72), b, tr[None], s)[0]
-        else:
-            joints = refined["joints"][f]
-            kps = np.full((26, 3), np.nan)
         out.append(BodyPose(timestamp_ns=int(scene.timestamps_ns[f]), pose_aa=aa, betas=b, trans_m=tr, scale=s,
-                            joints_m=joints, keypoints_m=kps, frame=frame, seq=int(seqs[f])))
+                            joints_m=J[f], keypoints_m=K[f], frame=frame, seq=int(seqs[f])))
     return out
 
 
