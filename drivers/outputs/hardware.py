@@ -211,7 +211,13 @@ class SerialLink:
         # time is waited for on top (a status read counted a servo silent that was not)
         ahead = self.queued() or 0
         self.write(request)
-        buf, deadline = b"", time.monotonic() + timeout + max(ahead * 10 / self.baudrate, ahead_s)
+        return self.collect_reply(time.monotonic() + timeout + max(ahead * 10 / self.baudrate, ahead_s), done)
+
+    def collect_reply(self, deadline: float, done, buf: bytes = b"") -> bytes:
+        """``buf`` and what arrives after it, read every 0.2 ms until ``done(all of it)`` says the
+        reply is complete (asked only when more came: done parses it) or ``deadline``
+        (``time.monotonic()``) passes; returns all of it. The wait of :meth:`query` and of a
+        Dynamixel's status read already sent (``DynamixelDriver._settle_health``)."""
         while True:
             # the port is read once more after the deadline: a process descheduled past it
             # (a loaded host) still takes the reply that came meanwhile (it read nothing, and a
@@ -219,7 +225,7 @@ class SerialLink:
             late = time.monotonic() >= deadline
             got = self.read_available()
             buf += got
-            if (got and done(buf)) or late:  # (done parses the reply: only when more of it came)
+            if (got and done(buf)) or late:
                 return buf
             time.sleep(0.0002)
 
@@ -1122,32 +1128,26 @@ class DynamixelDriver(Driver):
                              "buf": b"", "got": {}, "settled": self.link.loopback}
         return True
 
-    def _collect_health(self) -> bool:
-        """Take what came of the read in flight's replies (never blocks): True once every servo
-        has answered."""
+    def _took_health(self, buf: bytes) -> bool:
+        """``buf``, the read in flight's replies so far (kept in it, so a port that fails midway
+        loses none), parsed: True once every servo has answered."""
         r = self._reading
-        got = self.link.read_available()
-        if got:  # (parsed only when more came: _settle_health asks every 0.2 ms)
-            r["buf"] += got
-            pkts, _ = dynamixel.split_packets(r["buf"])
-            r["got"].update({i: (p[0], p[1:]) for i, inst, p in pkts if inst == dynamixel.STATUS
-                             and i in r["ids"] and p})
+        r["buf"] = buf
+        pkts, _ = dynamixel.split_packets(buf)
+        r["got"].update({i: (p[0], p[1:]) for i, inst, p in pkts if inst == dynamixel.STATUS
+                         and i in r["ids"] and p})
         return len(r["got"]) >= len(r["ids"])
 
     def _settle_health(self) -> None:
         """Wait for the replies of the read in flight until every servo has answered or its wait
         (:meth:`status_wait_s`, from when it went out) has passed: only what is left of it.
-        Nothing is written on the half-duplex bus before. The port is read once more after the
-        wait, as :meth:`SerialLink.query` does (a process descheduled past it)."""
+        Nothing is written on the half-duplex bus before. The wait is
+        :meth:`SerialLink.collect_reply`'s, as :meth:`SerialLink.query`'s is."""
         r = self._reading
         if r is None or r["settled"]:
             return
-        while True:
-            late = time.monotonic() >= r["end"]
-            if self._collect_health() or late:
-                r["settled"] = True
-                return
-            time.sleep(0.0002)
+        self.link.collect_reply(r["end"], self._took_health, r["buf"])
+        r["settled"] = True
 
     def enable(self):
         """Profile Velocity from max_speed (on-device speed limit), Goal Position where each servo
