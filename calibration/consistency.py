@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from mocapd.calibration.camera import CameraModel
-from mocapd.fitting.types import LR_GROUPS
+from mocapd.fitting.types import LR_GROUPS, LR_MIRROR
 
 #: fewer keypoints seen by the held view and placed by the others than this: no judgement
 MIN_KEYPOINTS = 6
@@ -104,11 +104,7 @@ def view_disagreement_px(cam: CameraModel, uv: np.ndarray, conf: np.ndarray, oth
             return r
 
     d = residual(uv, seen)
-    flipped, sflip = uv.copy(), seen.copy()
-    for a, b in _GROUPS:
-        flipped[a], flipped[b] = uv[b], uv[a]
-        sflip[a], sflip[b] = seen[b], seen[a]
-    df = residual(flipped, sflip)
+    df = residual(uv[LR_MIRROR], seen[LR_MIRROR])
     for a, b in _GROUPS:
         g = np.concatenate([a, b])
         both = np.isfinite(d[g]) & np.isfinite(df[g])

@@ -35,7 +35,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mocapd.calibration.camera import CameraModel
-from mocapd.fitting.types import LR_GROUPS, N_KP
+from mocapd.fitting.types import LR_GROUPS, LR_MIRROR
 
 #: scores within this fraction of the best are as good as it (the detector's own noise)
 NEAR_BEST = 0.01
@@ -157,15 +157,6 @@ def _epipolar(E: np.ndarray, f_ref: float, f_cam: float, x_ref: np.ndarray, x_ca
     return 0.5 * (f_cam * num / np.hypot(la[..., 0], la[..., 1]) + f_ref * num / np.hypot(lb[..., 0], lb[..., 1]))
 
 
-def _mirrored() -> np.ndarray:
-    perm = np.arange(N_KP)
-    for group in LR_GROUPS:
-        for left, right in group:
-            perm[left], perm[right] = right, left
-    return perm
-
-
-_MIRROR = _mirrored()
 _GROUP_KPS = [np.array([k for pair in g for k in pair]) for g in LR_GROUPS]
 
 
@@ -176,7 +167,7 @@ def _frame_scores(E: np.ndarray, f_ref: float, f_cam: float, x_ref: np.ndarray, 
     distance is lower (as the fusion undoes such swaps; the Pose2Sim demo's cam02 exchanges
     its legs and arms for 40 frames, which otherwise outweighs the timing in its scores)."""
     d = _epipolar(E, f_ref, f_cam, x_ref, x_cam)
-    flip = _epipolar(E, f_ref, f_cam, x_ref, x_cam[:, _MIRROR])
+    flip = _epipolar(E, f_ref, f_cam, x_ref, x_cam[:, LR_MIRROR])
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # (a group unseen in a frame: NaN means)
         for g in _GROUP_KPS:

@@ -24,6 +24,21 @@ HALPE_INDEX = {n: i for i, n in enumerate(HALPE_26)}
 LR_GROUP_NAMES = ("legs", "arms", "face")
 LR_GROUPS = [[(HALPE_INDEX["l_" + n], HALPE_INDEX["r_" + n]) for n in parts] for parts in (
     ("hip", "knee", "ankle", "big_toe", "small_toe", "heel"), ("shoulder", "elbow", "wrist"), ("eye", "ear"))]
+
+
+def _lr_mirror() -> np.ndarray:
+    perm = np.arange(N_KP)
+    for group in LR_GROUPS:
+        for left, right in group:
+            perm[left], perm[right] = right, left
+    perm.flags.writeable = False
+    return perm
+
+
+#: (N_KP,) ``x[LR_MIRROR]`` is Halpe-26 ``x`` with every left/right group exchanged (the labels a
+#: detector that swapped them all would give; its own inverse)
+LR_MIRROR = _lr_mirror()
+
 # Bones of the Halpe skeleton for drawing: (parent, child) keypoint indices.
 HALPE_BONES = (
     (17, 18), (18, 19), (0, 18), (0, 1), (0, 2), (1, 3), (2, 4),
