@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
 from typing import Generic, TypeVar
 
 T = TypeVar("T")
@@ -105,6 +106,17 @@ class Mailbox(_Closable, Generic[T]):
             self.gets += 1
             self._cond.notify_all()
             return v
+
+    def consume(self, poll_s: float) -> Iterator[T]:
+        """Each value as it comes, until the mailbox is drained (closed and empty): a stage
+        thread's loop over its input (``for item in box.consume(_POLL_S)``), ``poll_s`` a wait
+        (:meth:`close` ends one at once)."""
+        while True:
+            v = self.get(poll_s)
+            if v is not None:
+                yield v
+            elif self.drained:
+                return
 
     def _empty(self) -> bool:
         return not self._full

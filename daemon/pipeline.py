@@ -850,12 +850,7 @@ class _CameraWorker:
     def _perceive(self) -> None:
         p = self.pipe
         min_conf = p.cfg.model.min_keypoint_conf
-        while True:
-            item = self.job.get(_POLL_S)
-            if item is None:
-                if self.job.drained:
-                    break
-                continue
+        for item in self.job.consume(_POLL_S):
             f, trace = item
             if p._abort.is_set():
                 p._perc_results.put((self.name, _View(f, None, trace)))
@@ -1597,12 +1592,7 @@ class Pipeline:
     # -- perception: every camera of a set at once (fork-join) -------------
     def _perceive_sets(self) -> None:
         try:
-            while True:
-                item = self._set_box.get(_POLL_S)
-                if item is None:
-                    if self._set_box.drained:
-                        break
-                    continue
+            for item in self._set_box.consume(_POLL_S):
                 seq, frames = item
                 if self._abort.is_set():
                     continue
@@ -2122,12 +2112,7 @@ class Pipeline:
     # -- fusion ---------------------------------------------------------------
     def _fusion(self) -> None:
         try:
-            while True:
-                item = self._fusion_box.get(_POLL_S)
-                if item is None:
-                    if self._fusion_box.drained:
-                        break
-                    continue
+            for item in self._fusion_box.consume(_POLL_S):
                 if self._abort.is_set():
                     continue
                 seq, views, person = item
@@ -2443,12 +2428,8 @@ class Pipeline:
         thr = self.cfg.fitting.min_conf
         min_kp = self.cfg.filter.min_tracked_keypoints
         fcfg = self.cfg.filter
-        while True:
-            item: _FitIn | None = self._fit_box.get(_POLL_S)
-            if item is None:
-                if self._fit_box.drained:
-                    break
-                continue
+        item: _FitIn
+        for item in self._fit_box.consume(_POLL_S):
             if self._abort.is_set():
                 continue
             fit_pick_ns = time.monotonic_ns()
