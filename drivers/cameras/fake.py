@@ -57,9 +57,7 @@ class FakeCamera(_TimelineSource):
         return super()._read_internal(timeout)
 
     def _next_image(self):
-        i = self._index
-        self._index += 1
-        pts = int(round(i * 1e9 / self.cfg.fps))
+        i, pts = self._count_frame()
         if self._late(pts):
             return None, pts, {"index": i}
         return pattern_image(self.cfg.width, self.cfg.height, i, self.cfg.seed), pts, {"index": i}

@@ -188,6 +188,15 @@ class _TimelineSource(CameraSource):
     def _rewind(self) -> None:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def _count_frame(self) -> tuple[int, int]:
+        """For a source whose frames are numbered at ``fps`` (a fake or synthetic camera, an
+        image folder): the next frame's index, ``self._index`` (then advanced; the subclass
+        starts it at 0, and a finite one's ``_rewind`` sets it back), and its pts on this
+        pass, ``round(index * 1e9 / fps)`` ns."""
+        i = self._index
+        self._index += 1
+        return i, int(round(i * 1e9 / self.cfg.fps))
+
     def _frame_period_ns(self) -> int:
         return int(round(1e9 / self.cfg.fps))
 
@@ -411,10 +420,8 @@ class ImageFolderCamera(_TimelineSource):
         while True:
             if self._index >= len(self.files):
                 raise EndOfStream()
-            i = self._index
+            i, pts = self._count_frame()
             p = self.files[i]
-            self._index += 1
-            pts = int(round(i * 1e9 / self.cfg.fps))
             if self._late(pts):
                 return None, pts, {"index": i, "file": p.name}
             img = cv2.imread(str(p), cv2.IMREAD_COLOR)

@@ -182,9 +182,7 @@ class SyntheticCamera(_TimelineSource):
         return img, depth, gt
 
     def _next_image(self):
-        i = self._index
-        self._index += 1
-        pts = int(round(i * 1e9 / self.cfg.fps))
+        i, pts = self._count_frame()
         if self._late(pts):
             return None, pts, {"index": i}
         img, depth, gt = self.render(pts / 1e9)
