@@ -63,7 +63,7 @@ import numpy as np
 from mocapd.daemon.errors import MocapError, RecordingError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import to_yup
-from mocapd.drivers.outputs.takes import take_path
+from mocapd.drivers.outputs.takes import drop_oldest, take_path
 from mocapd.drivers.outputs.timegrid import grid_spacing, interpolate_rotvecs, resample
 from mocapd.fitting.rotations import rotvec_nearest
 
@@ -387,11 +387,9 @@ class AmassWriter:
         self.span_ns = self.span_with(int(pose.timestamp_ns))
         self._t_last = int(pose.timestamp_ns)
         self.frames += 1
-        if len(self._buf) > MAX_BUFFERED:
-            drop = len(self._buf) - MAX_BUFFERED
-            del self._buf[:drop]
-            self.lost += drop
-            self.frames -= drop
+        drop = drop_oldest(self._buf, MAX_BUFFERED)
+        self.lost += drop
+        self.frames -= drop
         if len(self._buf) >= FLUSH_FRAMES and not self._failing:
             self.flush()
         else:

@@ -34,7 +34,7 @@ import numpy as np
 from mocapd.daemon.errors import RecordingError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import LEAVES, rest_offsets, to_yup
-from mocapd.drivers.outputs.takes import take_path
+from mocapd.drivers.outputs.takes import drop_oldest, take_path
 from mocapd.drivers.outputs.timegrid import GridResampler, grid_spacing, interpolate_rotvecs
 from mocapd.fitting import rotations as rot
 from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS
@@ -259,11 +259,9 @@ class BvhWriter:
             self._angles = motion_angles(aa, self._angles)  # on from the frame before
             self._buf.append(motion_line(aa, root, self._angles).encode("ascii"))
             self.frames += 1
-        if len(self._buf) > MAX_BUFFERED:
-            drop = len(self._buf) - MAX_BUFFERED
-            del self._buf[:drop]
-            self.lost += drop
-            self.frames -= drop
+        drop = drop_oldest(self._buf, MAX_BUFFERED)
+        self.lost += drop
+        self.frames -= drop
         self._drain()  # written as it goes (while the disk refuses: every RETRY_S)
 
     def write(self, pose) -> bool:
@@ -276,10 +274,8 @@ class BvhWriter:
             if len(self._offsets) < self.settle:
                 self._offsets.append(rest_offsets(aa, J, pose.scale) * pose.scale)
             self._pending.append((t, aa, J))
-            if len(self._pending) > MAX_BUFFERED:  # the file cannot be created (a read-only folder)
-                drop = len(self._pending) - MAX_BUFFERED
-                del self._pending[:drop]
-                self.lost += drop
+            # (the file cannot be created: a read-only folder; not counted in frames yet)
+            self.lost += drop_oldest(self._pending, MAX_BUFFERED)
             if len(self._pending) >= self.settle:
                 self._create()
         else:

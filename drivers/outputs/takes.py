@@ -8,6 +8,8 @@ the take again, and a take that got no pose before a reload left no file, so the
 goes to the same name: the same warning again and again said nothing new). An AMASS take
 also reserves its name while it is written (its journal, ``walk.npz.partial``), and its next
 take after ``max_take_s`` (a rotation) takes the next free name the same way (at info).
+While the disk refuses a take, both hold it in memory up to a cap, the oldest frames
+dropped beyond it (:func:`drop_oldest`) and counted as ``lost``.
 """
 
 from __future__ import annotations
@@ -51,3 +53,13 @@ def take_path(path: Path, reserve: str = "", self_reserved: Path | None = None, 
     log.log(logging.WARNING if warn else logging.INFO, "%s exists (an earlier take): this take goes to %s",
             path, p.name)  # fmt: skip
     return p
+
+
+def drop_oldest(buf: list, cap: int) -> int:
+    """Delete the oldest items of ``buf`` beyond ``cap`` (the newest ``cap`` stay) and return
+    how many went: a file sink's frames waiting for the disk, which the caller counts lost."""
+    drop = len(buf) - cap
+    if drop <= 0:
+        return 0
+    del buf[:drop]
+    return drop
