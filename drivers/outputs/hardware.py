@@ -660,6 +660,16 @@ class Driver:
         self.device_fault_reports += 1
         log.warning("output %s: %s; the other %s go on", self.cfg.sink_name, why, others)
 
+    def _report_silent(self, silent: dict[int, str], back: list[int], others: str) -> None:
+        """The parts of the rig gone silent (``silent``: {id: why}) in :attr:`device_faults` as
+        ``("silent", id)``, each warned once (its message counts the reads or seconds, so it is
+        new at every check), and those answering again (``back``) out of it."""
+        for i, why in silent.items():
+            if ("silent", i) not in self.device_faults:
+                self._report_device(("silent", i), why, others)
+        for i in back:
+            self.device_faults.pop(("silent", i), None)
+
     def validate(self) -> None:
         """Encode min, neutral and max once: limits the wire cannot carry (or would not take as a
         position: :func:`~mocapd.daemon.config.command_range`) are a ConfigError now, not later."""
@@ -1476,11 +1486,7 @@ class DynamixelDriver(Driver):
         if silent and all(n >= self.cfg.status_misses for n in self._misses.values()):
             i, why = next(iter(silent.items()))
             raise DeviceIOError(f"no servo answered {self._misses[i]} status reads in a row ({why})")
-        for i, why in silent.items():
-            if ("silent", i) not in self.device_faults:  # (its message counts the reads: warned once)
-                self._report_device(("silent", i), why, "servos")
-        for i in back:
-            self.device_faults.pop(("silent", i), None)
+        self._report_silent(silent, back, "servos")
         if back:
             raise DeviceIOError(f"Dynamixel id {back[0]} answers again after its silence: the chain is enabled "
                                 "again (a servo whose power came back has its torque off)")
@@ -2002,11 +2008,7 @@ class CubemarsDriver(_CanDriver):
             self.temperature.pop(i, None)  # (no reading now: not shown as if current)
         if len(silent) == len(self.ids):
             raise DeviceIOError(next(iter(silent.values())))
-        for i, why in silent.items():
-            if ("silent", i) not in self.device_faults:  # (its message counts the seconds: warned once)
-                self._report_device(("silent", i), why, "motors")
-        for i in back:
-            self.device_faults.pop(("silent", i), None)
+        self._report_silent(silent, back, "motors")
         if back:
             raise DeviceIOError(f"CubeMars motor {back[0]} answers again (back from a power loss it is in rest "
                                 "mode, limp): motor mode is entered again")
