@@ -13,7 +13,6 @@ behind one condition, so a consumer can wait on all producers at once.
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Iterator
 from typing import Generic, TypeVar
 
@@ -53,6 +52,14 @@ class _Closable:
     def _empty(self) -> bool:  # called with the lock held
         raise NotImplementedError
 
+    def _wait_for_room(self, full, timeout: float | None) -> bool:
+        """A lossless ``put``'s wait (lock held) until ``full()`` is false: False when ``timeout``
+        passed first; raises :class:`Closed` when the mailbox closed meanwhile."""
+        room = self._cond.wait_for(lambda: not full() or self._closed, timeout)
+        if self._closed:
+            raise Closed(self.name)
+        return room
+
 
 class Mailbox(_Closable, Generic[T]):
     """One slot, latest value wins (or backpressure when ``lossless``).
@@ -76,15 +83,8 @@ class Mailbox(_Closable, Generic[T]):
         with self._cond:
             if self._closed:
                 raise Closed(self.name)
-            if self.lossless and self._full:
-                end = None if timeout is None else time.monotonic() + timeout
-                while self._full and not self._closed:
-                    left = None if end is None else end - time.monotonic()
-                    if left is not None and left <= 0:
-                        return False
-                    self._cond.wait(left)
-                if self._closed:
-                    raise Closed(self.name)
+            if self.lossless and self._full and not self._wait_for_room(lambda: self._full, timeout):
+                return False
             dropped = self._full
             if dropped:
                 self.drops += 1
@@ -143,12 +143,8 @@ class KeyedMailbox(_Closable, Generic[T]):
         with self._cond:
             if self._closed:
                 raise Closed(self.name)
-            if self.lossless and key in self._slots:
-                ok = self._cond.wait_for(lambda: key not in self._slots or self._closed, timeout)
-                if self._closed:
-                    raise Closed(self.name)
-                if not ok:
-                    return False
+            if self.lossless and key in self._slots and not self._wait_for_room(lambda: key in self._slots, timeout):
+                return False
             dropped = key in self._slots
             if dropped:
                 self.drops[key] = self.drops.get(key, 0) + 1
