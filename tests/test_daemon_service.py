@@ -303,6 +303,23 @@ def test_daemon_notify_messages_ready_watchdog_status_stopping(tmp_path):
     assert lis.msgs[-1][1].startswith("STOPPING=1")
 
 
+def _refused_at_start(cfg: Path, error: type[Exception], match: str):
+    """Run a daemon on ``cfg`` that must refuse to start with ``error`` matching ``match``
+    (a SIGTERM after 10 s ends one that starts after all); returns (service, rig) for the
+    checks on what it left behind."""
+    rig = FakeRig(fps=100)
+    svc = Service(cfg, make_components(rig), Notifier(env={}))
+    guard = threading.Timer(10.0, kill, (signal.SIGTERM,))  # a daemon that starts after all ends
+    guard.start()
+    try:
+        with pytest.raises(error, match=match):
+            svc.run()
+    finally:
+        guard.cancel()
+        svc.should_exit = True
+    return svc, rig
+
+
 def _run_with(svc, script, caplog=None, join_s: float = 5.0) -> None:
     """Run the daemon in this thread (signals are real) while ``script`` drives it from
     another, then wait ``join_s`` for the script; errors logged meanwhile go to caplog."""
@@ -662,16 +679,7 @@ def test_a_runtime_folder_others_can_write_is_refused_at_start(tmp_path):
 
     (tmp_path / "run").mkdir()
     (tmp_path / "run").chmod(0o777)
-    rig = FakeRig(fps=100)
-    svc = Service(write_cfg(tmp_path / "m.toml"), make_components(rig), Notifier(env={}))
-    guard = threading.Timer(10.0, kill, (signal.SIGTERM,))  # a daemon that starts after all ends
-    guard.start()
-    try:
-        with pytest.raises(UnsafeRuntimeDir, match="writable by everyone"):
-            svc.run()
-    finally:
-        guard.cancel()
-        svc.should_exit = True
+    svc, rig = _refused_at_start(write_cfg(tmp_path / "m.toml"), UnsafeRuntimeDir, "writable by everyone")
     assert svc.pipeline is None and not rig.opens  # refused before anything opened
 
 
@@ -1154,17 +1162,10 @@ def test_a_shell_daemon_beside_the_running_service_refuses_to_drive_hardware(tmp
     monkeypatch.delenv("MOCAPD_RUNTIME_DIR")
     monkeypatch.delenv("RUNTIME_DIRECTORY", raising=False)
     monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "xdg"))
-    hw = MAESTRO_ARM
-    rig = FakeRig(fps=100)
-    svc = Service(write_cfg(tmp_path / "hw.toml", extra=hw), make_components(rig), Notifier(env={}))
-    guard = threading.Timer(10.0, kill, (signal.SIGTERM,))  # a daemon that starts after all ends
-    guard.start()
     try:
-        with pytest.raises(ControlRefused, match=r"the system service .* already runs, .*drives hardware \(arm\)"):
-            svc.run()
+        svc, rig = _refused_at_start(write_cfg(tmp_path / "hw.toml", extra=MAESTRO_ARM), ControlRefused,
+                                     r"the system service .* already runs, .*drives hardware \(arm\)")
     finally:
-        guard.cancel()
-        svc.should_exit = True
         listener.close()
     assert svc.pipeline is None and not rig.opens and svc.control is None
     assert not (tmp_path / "xdg" / "mocapd" / "control.sock").exists()
@@ -1199,16 +1200,8 @@ def test_hardware_without_a_control_socket_is_refused(tmp_path, monkeypatch, cap
     deep = tmp_path / ("d" * 60) / ("e" * 60)
     monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(deep))
     hw = MAESTRO_ARM
-    rig = FakeRig(fps=100)
-    svc = Service(write_cfg(tmp_path / "hw.toml", extra=hw), make_components(rig), Notifier(env={}))
-    guard = threading.Timer(10.0, kill, (signal.SIGTERM,))  # a daemon that starts after all ends
-    guard.start()
-    try:
-        with pytest.raises(ControlRefused, match=r"drives hardware \(arm\).*refusing to start"):
-            svc.run()
-    finally:
-        guard.cancel()
-        svc.should_exit = True
+    svc, rig = _refused_at_start(write_cfg(tmp_path / "hw.toml", extra=hw), ControlRefused,
+                                 r"drives hardware \(arm\).*refusing to start")
     assert svc.pipeline is None and not rig.opens
     # no hardware: the daemon runs without the socket, and a SIGHUP that adds hardware is refused
     rig2 = FakeRig(fps=100)
