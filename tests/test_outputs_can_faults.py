@@ -466,6 +466,22 @@ def test_a_cubemars_motor_that_stops_answering_is_a_fault_and_motor_mode_is_ente
         ak.bus.shutdown()
 
 
+def _run_ticks(s, ak):
+    """``run(n)``: n ticks of the sink on a simulated clock (10 ms apart), each waiting until
+    the motors' thread has taken its frames."""
+    t = [0.0]
+
+    def run(n):
+        for _ in range(n):
+            s.submit(BENT)
+            s._tick(t[0])
+            wait_for(lambda: ak.bus.queue.empty(), 1.0)  # (the sink's clock is simulated)
+            time.sleep(0.0002)
+            t[0] += 0.01
+
+    return run
+
+
 def test_one_silent_cubemars_motor_is_reported_and_the_others_go_on(request, caplog):
     """One motor of two loses its power: the sink reconnected every ~0.6 s for as long as it was
     silent, entering motor mode again and ramping the other each time. Now it is the sink's
@@ -476,17 +492,7 @@ def test_one_silent_cubemars_motor_is_reported_and_the_others_go_on(request, cap
     ak = FakeAk(chan, [1, 2])
     s = sink_on("cubemars", chan, reply_timeout_s=0.5)
     try:
-        t = 0.0
-
-        def run(n):
-            nonlocal t
-            for _ in range(n):
-                s.submit(BENT)
-                s._tick(t)
-                wait_for(lambda: ak.bus.queue.empty(), 1.0)  # (the sink's clock is simulated)
-                time.sleep(0.0002)
-                t += 0.01
-
+        run = _run_ticks(s, ak)
         run(50)
         assert s.stats()["errors"] == 0 and all(ak.motor_mode.values())
         ak.power(2, False)
@@ -518,17 +524,7 @@ def test_a_cubemars_motor_off_at_the_start_is_reported_and_entered_once_it_answe
     ak.power(2, False)
     s = sink_on("cubemars", chan, reply_timeout_s=0.5)
     try:
-        t = 0.0
-
-        def run(n):
-            nonlocal t
-            for _ in range(n):
-                s.submit(BENT)
-                s._tick(t)
-                wait_for(lambda: ak.bus.queue.empty(), 1.0)
-                time.sleep(0.0002)
-                t += 0.01
-
+        run = _run_ticks(s, ak)
         run(100)
         st = s.stats()
         assert st["connected"] and st["reconnects"] == 0, s.last_error
@@ -541,20 +537,6 @@ def test_a_cubemars_motor_off_at_the_start_is_reported_and_entered_once_it_answe
     finally:
         s.driver.close()
         ak.close()
-
-
-def _run_ticks(s, ak):
-    t = [0.0]
-
-    def run(n):
-        for _ in range(n):
-            s.submit(BENT)
-            s._tick(t[0])
-            wait_for(lambda: ak.bus.queue.empty(), 1.0)  # (the sink's clock is simulated)
-            time.sleep(0.0002)
-            t[0] += 0.01
-
-    return run
 
 
 def test_a_cubemars_error_code_is_a_fault_of_that_motor_and_the_others_go_on(request, caplog):
