@@ -6,6 +6,7 @@ now, not frames that waited on the bus since; an e-stop's IDLE must reach every 
 (sent again while a heartbeat says closed loop); SocketCAN error frames (python-can receives
 them by default) are no device's frames, and a bus-off is a device fault."""
 
+import contextlib
 import logging
 import struct
 import sys
@@ -44,6 +45,7 @@ class _FakeNodes(threading.Thread):
 
     def __init__(self, channel):
         super().__init__(daemon=True)
+        self.channel = channel
         self.bus = can.Bus(channel, interface="virtual")
         self.lock = threading.Lock()
         self._halt = threading.Event()
@@ -482,17 +484,31 @@ def _run_ticks(s, ak):
     return run
 
 
-def test_one_silent_cubemars_motor_is_reported_and_the_others_go_on(request, caplog):
+@pytest.fixture
+def ak(request):
+    """Two AK motors (ids 1, 2) on a virtual channel of this test's own; closed after it."""
+    ak = FakeAk(f"cm-{request.node.name}", [1, 2])
+    yield ak
+    ak.close()
+
+
+@contextlib.contextmanager
+def _cubemars_on(ak, **kw):
+    """A CubeMars sink on ``ak``'s channel, with its ``run`` (``_run_ticks``); closed after."""
+    s = sink_on("cubemars", ak.channel, **kw)
+    try:
+        yield s, _run_ticks(s, ak)
+    finally:
+        s.driver.close()
+
+
+def test_one_silent_cubemars_motor_is_reported_and_the_others_go_on(ak, caplog):
     """One motor of two loses its power: the sink reconnected every ~0.6 s for as long as it was
     silent, entering motor mode again and ramping the other each time. Now it is the sink's
     device_fault (warned once) and the other goes on, on the same connection; when it answers
     again (in rest mode, limp: it ignores commands) the sink reconnects once, which enters motor
     mode from where each motor is."""
-    chan = f"cm1-{request.node.name}"
-    ak = FakeAk(chan, [1, 2])
-    s = sink_on("cubemars", chan, reply_timeout_s=0.5)
-    try:
-        run = _run_ticks(s, ak)
+    with _cubemars_on(ak, reply_timeout_s=0.5) as (s, run):
         run(50)
         assert s.stats()["errors"] == 0 and all(ak.motor_mode.values())
         ak.power(2, False)
@@ -510,21 +526,14 @@ def test_one_silent_cubemars_motor_is_reported_and_the_others_go_on(request, cap
         st = s.stats()
         assert st["reconnects"] == 1 and "CubeMars motor 2 answers again" in s.last_error, s.last_error
         assert st["device_fault"] == "" and all(ak.motor_mode.values())
-    finally:
-        s.driver.close()
-        ak.close()
 
 
-def test_a_cubemars_motor_off_at_the_start_is_reported_and_entered_once_it_answers(request):
+def test_a_cubemars_motor_off_at_the_start_is_reported_and_entered_once_it_answers(ak):
     """A motor without power at the connection answers no enter motor mode: reported, the other
     goes on; powered, it answers the commands in rest mode (ignoring them): one reconnect
     enters motor mode."""
-    chan = f"cm0-{request.node.name}"
-    ak = FakeAk(chan, [1, 2])
     ak.power(2, False)
-    s = sink_on("cubemars", chan, reply_timeout_s=0.5)
-    try:
-        run = _run_ticks(s, ak)
+    with _cubemars_on(ak, reply_timeout_s=0.5) as (s, run):
         run(100)
         st = s.stats()
         assert st["connected"] and st["reconnects"] == 0, s.last_error
@@ -534,21 +543,14 @@ def test_a_cubemars_motor_off_at_the_start_is_reported_and_entered_once_it_answe
         run(60)
         assert s.stats()["reconnects"] == 1 and ak.motor_mode == {1: True, 2: True}, s.last_error
         assert s.stats()["device_fault"] == ""
-    finally:
-        s.driver.close()
-        ak.close()
 
 
-def test_a_cubemars_error_code_is_a_fault_of_that_motor_and_the_others_go_on(request, caplog):
+def test_a_cubemars_error_code_is_a_fault_of_that_motor_and_the_others_go_on(ak, caplog):
     """With mit_reply_status, an 8-byte reply's byte 7 (the motor's error code) is read: motor 2
     over temperature is the sink's device_fault by name, warned once, while motor 1 goes on
     being driven on the same connection (no reconnect); its temperature (byte 6) is in the
     stats; the fault ends with the first reply whose code is 0."""
-    chan = f"cme-{request.node.name}"
-    ak = FakeAk(chan, [1, 2])
-    s = sink_on("cubemars", chan, reply_timeout_s=0.5, mit_reply_status=True)
-    try:
-        run = _run_ticks(s, ak)
+    with _cubemars_on(ak, reply_timeout_s=0.5, mit_reply_status=True) as (s, run):
         run(30)
         st = s.stats()
         assert st["errors"] == 0 and st["device_fault"] == "", s.last_error
@@ -574,19 +576,12 @@ def test_a_cubemars_error_code_is_a_fault_of_that_motor_and_the_others_go_on(req
             ak.error[2] = 9
         run(10)
         assert s.stats()["device_fault"] == "CubeMars motor 2: error code 9 (not in the manual's table), 60 °C"
-    finally:
-        s.driver.close()
-        ak.close()
 
 
-def test_a_silent_cubemars_motor_shows_no_stale_temperature_and_codes_are_read_without_a_timeout(request):
+def test_a_silent_cubemars_motor_shows_no_stale_temperature_and_codes_are_read_without_a_timeout(ak):
     """A motor that falls silent takes its last temperature out of the stats (it was shown as
     if current); with reply_timeout_s = 0 (silence not checked) the error codes are still read."""
-    chan = f"cmt-{request.node.name}"
-    ak = FakeAk(chan, [1, 2])
-    s = sink_on("cubemars", chan, reply_timeout_s=0.5, mit_reply_status=True)
-    try:
-        run = _run_ticks(s, ak)
+    with _cubemars_on(ak, reply_timeout_s=0.5, mit_reply_status=True) as (s, run):
         run(30)
         assert s.stats()["motor_2_temperature_c"] == 25
         ak.power(2, False)
@@ -594,48 +589,33 @@ def test_a_silent_cubemars_motor_shows_no_stale_temperature_and_codes_are_read_w
         st = s.stats()
         assert st["device_fault"].startswith("CubeMars motor 2: no reply"), st["device_fault"]
         assert "motor_2_temperature_c" not in st and st["motor_1_temperature_c"] == 25
-    finally:
-        s.driver.close()
     ak.power(2, True)
     with ak.lock:
         ak.error[2] = 4
-    s = sink_on("cubemars", chan, reply_timeout_s=0, mit_reply_status=True)
-    try:
-        _run_ticks(s, ak)(30)
+    with _cubemars_on(ak, reply_timeout_s=0, mit_reply_status=True) as (s, run):
+        run(30)
         st = s.stats()
         assert st["device_fault"] == "CubeMars motor 2: error code 4 (under voltage), 25 °C", st["device_fault"]
         assert st["connected"] and st["reconnects"] == 0
-    finally:
-        s.driver.close()
-        ak.close()
 
 
-def test_cubemars_reply_status_is_off_by_default_and_short_replies_carry_none(request):
+def test_cubemars_reply_status_is_off_by_default_and_short_replies_carry_none(ak):
     """The manual gives the MIT reply's DLC as 6 and the encoding of bytes 6-7 only for servo
     mode: decoding them is opted into (mit_reply_status). Off, an error code is not read (no
     fault, no temperature); on, a 6-byte reply carries neither and its position still counts."""
-    chan = f"cmo-{request.node.name}"
-    ak = FakeAk(chan, [1, 2])
     with ak.lock:
         ak.error[2] = 2
-    s = sink_on("cubemars", chan, reply_timeout_s=0.5)
-    try:
-        _run_ticks(s, ak)(30)
+    with _cubemars_on(ak, reply_timeout_s=0.5) as (s, run):
+        run(30)
         st = s.stats()
         assert st["device_fault"] == "" and not any(k.endswith("_temperature_c") for k in st), st
-    finally:
-        s.driver.close()
     with ak.lock:
         ak.dlc = 6
-    s = sink_on("cubemars", chan, reply_timeout_s=0.5, mit_reply_status=True)
-    try:
-        _run_ticks(s, ak)(30)
+    with _cubemars_on(ak, reply_timeout_s=0.5, mit_reply_status=True) as (s, run):
+        run(30)
         st = s.stats()
         assert st["connected"] and st["errors"] == 0 and st["device_fault"] == "", (s.last_error, st["device_fault"])
         assert not any(k.endswith("_temperature_c") for k in st) and ak.commands[1] > 20
-    finally:
-        s.driver.close()
-        ak.close()
 
 
 def test_an_error_class_is_logged_once_not_at_every_reconnect(request, caplog):
