@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -35,6 +36,14 @@ def board_poses(board: Board, n: int, seed: int = 0, dist_m: float = 0.9):
 
 def rendered_views(board: Board, n: int, seed: int = 0, cam: CameraModel = TRUE):
     return [board.render_view(cam, R, t) for R, t in board_poses(board, n, seed)]
+
+
+def write_rendered_views(folder: Path, board: Board, n: int, seed: int = 0) -> Path:
+    """``rendered_views`` saved as folder/00.png, 01.png, … (the folder made if need be)."""
+    folder.mkdir(exist_ok=True)
+    for i, im in enumerate(rendered_views(board, n, seed=seed)):
+        cv2.imwrite(str(folder / f"{i:02d}.png"), im)
+    return folder
 
 
 @pytest.mark.parametrize("kind", ["charuco", "checkerboard"])
@@ -120,10 +129,7 @@ def test_cli_intrinsics_merges_into_existing_file(tmp_path, capsys):
     from mocapd.daemon.cli import main
 
     board = Board("charuco", (7, 5), 0.04)
-    d = tmp_path / "cam07"
-    d.mkdir()
-    for i, im in enumerate(rendered_views(board, 8, seed=4)):
-        cv2.imwrite(str(d / f"{i:02d}.png"), im)
+    d = write_rendered_views(tmp_path / "cam07", board, 8, seed=4)
     other = CameraModel.from_fov("other", (640, 480), 60).look_at([1, 1, 1], [0, 0, 0])
     out = tmp_path / "calib.toml"
     save_calibration({"other": other}, out)

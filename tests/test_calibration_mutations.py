@@ -484,13 +484,12 @@ def test_video_sampling_every_s_and_frame_cap(tmp_path):
 
 
 def test_views_without_a_board_are_reported(tmp_path):
-    from test_calibration_intrinsics import rendered_views
+    from test_calibration_intrinsics import write_rendered_views
 
     from mocapd.calibration.intrinsics import calibrate_intrinsics
 
     board = Board("charuco", (7, 5), 0.04)
-    for i, im in enumerate(rendered_views(board, 6, seed=4)):
-        cv2.imwrite(str(tmp_path / f"{i:02d}.png"), im)
+    write_rendered_views(tmp_path, board, 6, seed=4)
     cv2.imwrite(str(tmp_path / "99_blank.png"), np.full((600, 800), 128, np.uint8))
     res = calibrate_intrinsics([tmp_path], board, progress=False)
     assert (str(tmp_path / "99_blank.png"), "no board") in res.rejected
@@ -625,13 +624,10 @@ def test_cli_show_json_matches_the_qualisys_file(pose2sim_demo, capsys):
 
 def test_cli_intrinsics_names_the_camera_after_its_folder_and_keeps_its_pose(tmp_path, capsys):
     """Pose2Sim's layout: int_cam02_img/ holds camera cam02's board images."""
-    from test_calibration_intrinsics import rendered_views
+    from test_calibration_intrinsics import write_rendered_views
 
     board = Board("charuco", (7, 5), 0.04)
-    d = tmp_path / "int_cam02_img"
-    d.mkdir()
-    for i, im in enumerate(rendered_views(board, 8, seed=4)):
-        cv2.imwrite(str(d / f"{i:02d}.png"), im)
+    d = write_rendered_views(tmp_path / "int_cam02_img", board, 8, seed=4)
     posed = CameraModel.from_fov("cam02", (800, 600), 60).look_at([1.0, 1.5, 2.0], [0, 1, 0])
     out = tmp_path / "calib.toml"
     save_calibration([posed], out)
