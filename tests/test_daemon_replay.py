@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from camera_fakes import cut_mp4, noisy_video  # noqa: E402
+from camera_fakes import cut_mp4, noisy_video, write_video  # noqa: E402
 from daemon_fakes import FakeRig, FakeSink, calibration_for, make_components, read_json  # noqa: E402
 
 from mocapd.daemon.errors import ConfigError, MocapError  # noqa: E402
@@ -929,36 +929,36 @@ def test_replay_preview_on_a_taken_port_is_a_clear_error_before_the_replay(tmp_p
     assert not started
 
 
+def _replay_two_videos_recorded(tmp_path, n_frames: int, offsets_ms: dict[str, float]):
+    """Replay (fast) two grey videos cam0, cam1 of ``n_frames`` at 20 fps, the config's cameras
+    of those names lending ``time_offset_ms`` from ``offsets_ms``, with --out-recording
+    r.mcap; -> (run, the replay's config, the recording read back without images)."""
+    from mocapd.daemon.config import validate_dict
+
+    rec_mod = pytest.importorskip("mocapd.drivers.recording")
+    vids = [write_video(tmp_path / f"{n}.avi", (np.full((48, 64, 3), 10 * i, np.uint8) for i in range(n_frames)), 20.0)
+            for n in ("cam0", "cam1")]
+    base = validate_dict({"cameras": [{"name": n, "kind": "fake", "time_offset_ms": ms} for n, ms in offsets_ms.items()],
+                          "metrics": {"enabled": False}, "preview": {"enabled": False}}, "<t>")
+    cfg = replay_config(vids, base, outputs=False)
+    comp = _real_video_components(FakeRig())
+    comp.make_recorder = rec_mod.McapRecorder
+    run, err = _in_thread(lambda: run_replay(cfg, fast=True, calibration=calibration_for(["cam0", "cam1"]),
+                                             components=comp, out_recording=tmp_path / "r.mcap"), 60)
+    assert err is None, err
+    return run, cfg, rec_mod.read_recording(tmp_path / "r.mcap", images=False)
+
+
 def test_a_replay_with_a_negative_time_offset_skips_and_counts_the_frames_before_the_rigs_start(tmp_path):
     """A video lent ``time_offset_ms = -50`` by the config's camera of its name starts 50 ms
     earlier on the rig's timeline: its frames before 0 would have negative times (a recording's
     message times are unsigned: the demo with cam03 at -47.8 ms failed to record them), so they
     are skipped, counted per camera and named in the summary; the rest is replayed."""
-    import cv2
-
-    from mocapd.daemon.config import validate_dict
     from mocapd.daemon.replay import summary_rows
 
-    vids = []
-    for n in ("cam0", "cam1"):
-        p = tmp_path / f"{n}.avi"
-        w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (64, 48))
-        for i in range(12):
-            w.write(np.full((48, 64, 3), 10 * i, np.uint8))
-        w.release()
-        vids.append(p)
-    base = validate_dict({"cameras": [{"name": "cam1", "kind": "fake", "time_offset_ms": -50.0}],
-                          "metrics": {"enabled": False}, "preview": {"enabled": False}}, "<t>")
-    cfg = replay_config(vids, base, outputs=False)
+    run, cfg, rec = _replay_two_videos_recorded(tmp_path, 12, {"cam1": -50.0})
     assert [c.time_offset_ms for c in cfg.cameras] == [0.0, -50.0]
-    comp = _real_video_components(FakeRig())
-    comp.make_recorder = pytest.importorskip("mocapd.drivers.recording").McapRecorder
-    run, err = _in_thread(lambda: run_replay(cfg, fast=True, calibration=calibration_for(["cam0", "cam1"]),
-                                             components=comp, out_recording=tmp_path / "r.mcap"), 60)
-    assert err is None, err
-    from mocapd.drivers.recording import read_recording
-
-    rec = read_recording(tmp_path / "r.mcap", images=False)  # (every frame recorded, none lost to its time)
+    # (every frame recorded, none lost to its time)
     assert rec.complete and sorted(rec.keypoints) == ["cam0", "cam1"] and len(rec.keypoints["cam1"]) == 11
     assert run.extra["before_start"] == {"cam1": 1}  # (frames at 0 and 50 ms: the first lands at -50)
     assert dict(summary_rows(run))["cam1 before start"].startswith("1 frame(s) before the rig's time 0")
@@ -973,28 +973,7 @@ def test_a_replays_recording_starts_at_the_rigs_time_0_whichever_camera_writes_f
     -3.3 ms, and recording that replay clamped it to 0 with a warning while its keypoints and
     pose kept -3.3 ms. Here both videos lie 5 ms on (their cameras' ``time_offset_ms``): the
     start is 0 and the frames keep their 5 ms, as the poses do."""
-    import cv2
-
-    from mocapd.daemon.config import validate_dict
-    from mocapd.drivers.recording import read_recording
-
-    vids = []
-    for n in ("cam0", "cam1"):
-        p = tmp_path / f"{n}.avi"
-        w = cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (64, 48))
-        for i in range(6):
-            w.write(np.full((48, 64, 3), 10 * i, np.uint8))
-        w.release()
-        vids.append(p)
-    base = validate_dict({"cameras": [{"name": n, "kind": "fake", "time_offset_ms": 5.0} for n in ("cam0", "cam1")],
-                          "metrics": {"enabled": False}, "preview": {"enabled": False}}, "<t>")
-    cfg = replay_config(vids, base, outputs=False)
-    comp = _real_video_components(FakeRig())
-    comp.make_recorder = pytest.importorskip("mocapd.drivers.recording").McapRecorder
-    run, err = _in_thread(lambda: run_replay(cfg, fast=True, calibration=calibration_for(["cam0", "cam1"]),
-                                             components=comp, out_recording=tmp_path / "r.mcap"), 60)
-    assert err is None, err
-    rec = read_recording(tmp_path / "r.mcap", images=False)
+    run, _, rec = _replay_two_videos_recorded(tmp_path, 6, {"cam0": 5.0, "cam1": 5.0})
     assert rec.complete and rec.metadata["mocapd"]["start_monotonic_ns"] == "0"
     assert rec.start_ns == 0
     assert min(r.timestamp_ns for r in run.results) == 5_000_000
