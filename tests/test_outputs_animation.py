@@ -33,12 +33,9 @@ def free_udp_port() -> int:
     return p
 
 
-def test_vmc_time_steps_with_the_poses_after_long_uptime():
-    """/VMC/Ext/T is a float32: counted from the sink's first pose, 60 fps poses after 28 h of
-    uptime still step by 1/60 s (as float32 seconds since boot they stepped by 15.6 or 23.4 ms)."""
+def _vmc_times(poses_ns):
+    """The /VMC/Ext/T a VMC sink sends for poses captured at ``poses_ns`` (its socket a fake)."""
     from pythonosc.osc_bundle import OscBundle
-
-    from mocapd.drivers.outputs.vmc import VmcClock, VmcSink
 
     sent = []
 
@@ -50,40 +47,24 @@ def test_vmc_time_steps_with_the_poses_after_long_uptime():
 
         def close(self):
             pass
+
+    from mocapd.drivers.outputs.vmc import VmcClock, VmcSink
 
     (s,) = build_sinks([OutputConfig(kind="vmc")])
     assert isinstance(s, VmcSink)
     s.sock = Sock()
     s.clock = VmcClock(s.addr)  # (not the target's, which other tests' sinks went on)
-    t0 = 28 * 3600 * 10**9
-    for k in range(6):
-        s._handle(make_pose(t_ns=t0 + k * 16_666_667))
-    ts = [OscBundle(d).content(0).params[0] for d in sent]
-    np.testing.assert_allclose(np.diff(ts), 1 / 60, atol=1e-6)
-
-
-def _vmc_times(poses_ns):
-    from pythonosc.osc_bundle import OscBundle
-
-    sent = []
-
-    class Sock:
-        family = socket.AF_INET
-
-        def sendto(self, data, addr):
-            sent.append(data)
-
-        def close(self):
-            pass
-
-    from mocapd.drivers.outputs.vmc import VmcClock
-
-    (s,) = build_sinks([OutputConfig(kind="vmc")])
-    s.sock = Sock()
-    s.clock = VmcClock(s.addr)  # (not the target's, which other tests' sinks went on)
     for t in poses_ns:
         s._handle(make_pose(t_ns=t))
     return np.array([OscBundle(d).content(0).params[0] for d in sent])
+
+
+def test_vmc_time_steps_with_the_poses_after_long_uptime():
+    """/VMC/Ext/T is a float32: counted from the sink's first pose, 60 fps poses after 28 h of
+    uptime still step by 1/60 s (as float32 seconds since boot they stepped by 15.6 or 23.4 ms)."""
+    t0 = 28 * 3600 * 10**9
+    ts = _vmc_times([t0 + k * 16_666_667 for k in range(6)])
+    np.testing.assert_allclose(np.diff(ts), 1 / 60, atol=1e-6)
 
 
 def test_vmc_time_goes_on_across_a_clock_that_steps_back():
