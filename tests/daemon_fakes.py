@@ -386,6 +386,17 @@ def config(n_cams=1, calibrated=False, tmp=None, **sections):
     return validate_dict(d, src)
 
 
+def run_to_end(pipe, wait_s: float = 30.0) -> dict:
+    """Start a lossless ``pipe``, assert that its fake files end within ``wait_s``, stop it
+    (also when they do not); -> its stats."""
+    pipe.start()
+    try:
+        assert pipe.wait_done(wait_s)
+    finally:
+        pipe.stop(2)
+    return pipe.stats()
+
+
 
 
 def read_json(ws, stop: threading.Event, on_message) -> None:

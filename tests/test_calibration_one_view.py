@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from daemon_fakes import FakeFitter, FakeRig, FakeSink, config, make_components  # noqa: E402
+from daemon_fakes import FakeFitter, FakeRig, FakeSink, config, make_components, run_to_end  # noqa: E402
 
 from mocapd.calibration.camera import CameraModel  # noqa: E402
 from mocapd.calibration.triangulate import on_rays, one_view, swaps_against_prior, triangulate  # noqa: E402
@@ -124,13 +124,9 @@ def _replay(one_view_component: bool, n: int = 30):
     results = []
     pipe = Pipeline(config(3, calibrated=True, filter={"enabled": False}), comp, lossless=True,
                     on_result=results.append)
-    pipe.start()
-    try:
-        assert pipe.wait_done(30)
-    finally:
-        pipe.stop(2)
+    st = run_to_end(pipe)
     assert len(results) == n
-    return results, pipe.stats(), cams
+    return results, st, cams
 
 
 def test_a_set_with_one_calibrated_view_is_placed_on_its_rays_by_the_last_triangulated_set():

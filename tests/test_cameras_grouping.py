@@ -352,15 +352,11 @@ def test_the_pipeline_measures_the_spread_of_its_multi_view_sets():
     import dataclasses
 
     from mocapd.daemon.pipeline import Pipeline
-    from tests.daemon_fakes import FakeRig, config, make_components
+    from tests.daemon_fakes import FakeRig, config, make_components, run_to_end
 
     comp = dataclasses.replace(make_components(FakeRig(fps=50, n_frames=6, file_time=True)), make_grouper=FrameGrouper)
     pipe = Pipeline(config(2), comp, lossless=True)
-    pipe.start()
-    try:
-        assert pipe.wait_done(20)
-    finally:
-        pipe.stop(2)
+    run_to_end(pipe, 20)
     h = pipe.metrics.set_spread.collect()[0].samples
     count = next(s.value for s in h if s.name.endswith("_count"))
     assert count == pipe.stats()["set_views"].get(2, 0) > 0

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from daemon_fakes import FakeFitter, FakeRig, FakeSink, GapRig, config, make_components  # noqa: E402
+from daemon_fakes import FakeFitter, FakeRig, FakeSink, GapRig, config, make_components, run_to_end  # noqa: E402
 
 from mocapd.daemon.mailbox import Closed, KeyedMailbox  # noqa: E402
 from mocapd.daemon.pipeline import Pipeline  # noqa: E402
@@ -48,12 +48,7 @@ def test_a_one_euro_filter_fed_another_shape_starts_afresh_at_that_value():
 def _run_lossless(comp, cfg):
     out = []
     pipe = Pipeline(cfg, comp, lossless=True, on_result=out.append)
-    try:
-        pipe.start()
-        assert pipe.wait_done(10)
-    finally:
-        pipe.stop(2)
-    return out, pipe.stats()
+    return out, run_to_end(pipe, 10)
 
 
 def _poses(filter_cfg):

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from daemon_fakes import FakeFitter, FakeRig, FakeSink, config, make_components  # noqa: E402
+from daemon_fakes import FakeFitter, FakeRig, FakeSink, config, make_components, run_to_end  # noqa: E402
 
 from mocapd.calibration import association  # noqa: E402
 from mocapd.calibration.camera import CameraModel  # noqa: E402
@@ -133,13 +133,9 @@ def run(world: World, n_frames: int, **cfg_sections):
     results = []
     pipe = Pipeline(config(4, calibrated=True, **cfg_sections), comp, lossless=True, on_result=results.append)
     world.pipe = pipe
-    pipe.start()
-    try:
-        assert pipe.wait_done(30)
-    finally:
-        pipe.stop(2)
+    st = run_to_end(pipe)
     assert len(results) == n_frames
-    return results, pipe.stats()
+    return results, st
 
 
 def pelvis(r) -> np.ndarray:

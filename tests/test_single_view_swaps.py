@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from daemon_fakes import FakeFitter, FakeRig, FakeSink, config, make_components  # noqa: E402
+from daemon_fakes import FakeFitter, FakeRig, FakeSink, config, make_components, run_to_end  # noqa: E402
 
 from mocapd.calibration.camera import CameraModel  # noqa: E402
 from mocapd.calibration.triangulate import swaps_against_previous  # noqa: E402
@@ -122,13 +122,9 @@ def _replay(seen: _Seen, n: int, n_cams: int = 1, calibration=None, spy=None, im
     results = []
     pipe = Pipeline(config(n_cams, calibrated=calibration is not None, filter={"enabled": False, **filt}), comp,
                     lossless=True, on_result=results.append)
-    pipe.start()
-    try:
-        assert pipe.wait_done(30)
-    finally:
-        pipe.stop(2)
+    st = run_to_end(pipe)
     assert len(results) == n
-    return sorted(results, key=lambda r: r.timestamp_ns), pipe.stats()
+    return sorted(results, key=lambda r: r.timestamp_ns), st
 
 
 def test_a_lone_webcams_exchanged_legs_are_exchanged_back_and_counted():
