@@ -403,20 +403,28 @@ def _received(rx) -> list:
     return msgs
 
 
-def test_odrive_closed_loop_positions_then_idle(request):
-    chan = f"odrive-{request.node.name}"
+def _ticked_on_a_bus(request, kind: str, n_channels: int, n_ticks: int, shutdown_s: float, pose=None, **kw):
+    """A ``kind`` sink of ``n_channels`` on a virtual CAN bus of this test's own, ticked
+    ``n_ticks`` times 10 ms apart (``pose`` submitted before each, when given), then shut down
+    within ``shutdown_s``; -> (the sink, every message it put on the bus)."""
+    chan = f"{kind}-{request.node.name}"
     rx = can.Bus(chan, interface="virtual")
-    s = hw_sink("odrive", 2, port=chan, interface="virtual", ramp_s=0.1)
+    s = hw_sink(kind, n_channels, port=chan, interface="virtual", **kw)
     try:
         t = 0.0
-        for _ in range(30):
-            s.submit(make_pose(np.full((24, 3), 0.5)))
+        for _ in range(n_ticks):
+            if pose is not None:
+                s.submit(pose)
             s._tick(t)
             t += 0.01
-        s._shutdown(0.2)
-        msgs = _received(rx)
+        s._shutdown(shutdown_s)
+        return s, _received(rx)
     finally:
         rx.shutdown()
+
+
+def test_odrive_closed_loop_positions_then_idle(request):
+    s, msgs = _ticked_on_a_bus(request, "odrive", 2, 30, 0.2, pose=make_pose(np.full((24, 3), 0.5)), ramp_s=0.1)
     nodes = [c.index for c in s.cfg.channels]
     assert [(m.arbitration_id, m.data[0]) for m in msgs[:2]] == [((n << 5) | 7, 8) for n in nodes]
     assert [(m.arbitration_id, m.data[0]) for m in msgs[-2:]] == [((n << 5) | 7, 1) for n in nodes]
@@ -429,18 +437,7 @@ def test_odrive_closed_loop_positions_then_idle(request):
 
 
 def test_cubemars_enter_command_exit(request):
-    chan = f"cm-{request.node.name}"
-    rx = can.Bus(chan, interface="virtual")
-    s = hw_sink("cubemars", 1, port=chan, interface="virtual", ramp_s=0.1, mit_kp=50.0, mit_kd=1.0)
-    try:
-        t = 0.0
-        for _ in range(5):
-            s._tick(t)
-            t += 0.01
-        s._shutdown(0.1)
-        msgs = _received(rx)
-    finally:
-        rx.shutdown()
+    s, msgs = _ticked_on_a_bus(request, "cubemars", 1, 5, 0.1, ramp_s=0.1, mit_kp=50.0, mit_kd=1.0)
     motor = s.cfg.channels[0].index
     assert all(m.arbitration_id == motor for m in msgs)
     assert bytes(msgs[0].data) == bytes.fromhex("FFFFFFFFFFFFFFFC")
