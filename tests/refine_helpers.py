@@ -1,8 +1,11 @@
-"""What the refine tests share: a queue config in a test's folder and a saved toy scene."""
+"""What the refine tests share: a queue config in a test's folder and a saved toy scene
+(and a module's fixture of one)."""
 
 from __future__ import annotations
 
 from pathlib import Path
+
+import pytest
 
 from mocapd.daemon.config import RefineConfig
 
@@ -24,3 +27,14 @@ def toy_scene_file(folder: Path, **scene_kw) -> Path:
     p = folder / "toy.npz"
     scene.save(p)
     return p
+
+
+def scene_file_fixture(**scene_kw):
+    """A module-scoped ``scene_file`` fixture: ``toy_scene_file(**scene_kw)`` saved once for
+    the module (``scene_file = scene_file_fixture(...)`` at a test module's top)."""
+
+    @pytest.fixture(scope="module", name="scene_file")
+    def _scene_file(tmp_path_factory):
+        return toy_scene_file(tmp_path_factory.mktemp("scene"), **scene_kw)
+
+    return _scene_file

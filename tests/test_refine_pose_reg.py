@@ -11,16 +11,13 @@ import pytest
 torch = pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
 
 sys.path.insert(0, str(Path(__file__).parent))
-from refine_helpers import TINY, refine_cfg, toy_scene_file  # noqa: E402
+from refine_helpers import TINY, refine_cfg, scene_file_fixture  # noqa: E402
 
 from mocapd.daemon.errors import ConfigError  # noqa: E402
 
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
-
-@pytest.fixture(scope="module")
-def scene_file(tmp_path_factory):
-    return toy_scene_file(tmp_path_factory.mktemp("scene"), n_frames=3, n_cameras=2, size_wh=(16, 16))
+scene_file = scene_file_fixture(n_frames=3, n_cameras=2, size_wh=(16, 16))
 
 
 def test_the_config_chooses_the_form_and_a_bad_one_is_named(tmp_path):

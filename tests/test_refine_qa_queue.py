@@ -20,17 +20,14 @@ from mocapd.daemon.config import RefineConfig  # noqa: E402
 from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from refine_helpers import refine_cfg, toy_scene_file  # noqa: E402
+from refine_helpers import refine_cfg, scene_file_fixture  # noqa: E402
 
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
 TINY = {"iters": 4, "n_rays": 32, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 0,
         "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
 
-
-@pytest.fixture(scope="module")
-def scene_file(tmp_path_factory):
-    return toy_scene_file(tmp_path_factory.mktemp("scene"), n_frames=2, n_cameras=1, size_wh=(16, 16))
+scene_file = scene_file_fixture(n_frames=2, n_cameras=1, size_wh=(16, 16))
 
 
 def _old(p: Path, age_s: float = 3600) -> Path:

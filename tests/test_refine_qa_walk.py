@@ -15,15 +15,11 @@ import pytest
 pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
 
 sys.path.insert(0, str(Path(__file__).parent))
-from refine_helpers import TINY, refine_cfg, toy_scene_file  # noqa: E402
+from refine_helpers import TINY, refine_cfg, scene_file_fixture  # noqa: E402
 
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
-
-
-@pytest.fixture(scope="module")
-def scene_file(tmp_path_factory):
-    return toy_scene_file(tmp_path_factory.mktemp("scene"), n_frames=3, n_cameras=2, size_wh=(20, 20))
+scene_file = scene_file_fixture(n_frames=3, n_cameras=2, size_wh=(20, 20))
 
 
 def _small_files(limit: int):

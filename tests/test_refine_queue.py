@@ -20,7 +20,7 @@ from mocapd.daemon.errors import MocapError  # noqa: E402
 from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from refine_helpers import refine_cfg, toy_scene_file  # noqa: E402
+from refine_helpers import refine_cfg, scene_file_fixture  # noqa: E402
 
 pytestmark = pytest.mark.torch
 
@@ -28,10 +28,7 @@ pytestmark = pytest.mark.torch
 TINY = {"iters": 6, "n_rays": 48, "n_coarse": 8, "n_fine": 4, "ckpt_every": 2, "render_every": 3,
         "pose_start": 2, "pose_gate_psnr": -1e9, "eval_images": 1}
 
-
-@pytest.fixture(scope="module")
-def scene_file(tmp_path_factory):
-    return toy_scene_file(tmp_path_factory.mktemp("scene"), n_frames=4, n_cameras=2, size_wh=(20, 20))
+scene_file = scene_file_fixture(n_frames=4, n_cameras=2, size_wh=(20, 20))
 
 
 def _submit(q: RefineQueue, scene_file: Path):
