@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from mocapd.daemon.config import RefineConfig
@@ -27,6 +28,13 @@ def toy_scene_file(folder: Path, **scene_kw) -> Path:
     p = folder / "toy.npz"
     scene.save(p)
     return p
+
+
+def same_motion(amass_a, amass_b) -> bool:
+    """The two AMASS npz files hold the same poses and trans, bit for bit (a resumed or
+    re-run job against its reference)."""
+    a, b = np.load(amass_a), np.load(amass_b)
+    return np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])
 
 
 def scene_file_fixture(**scene_kw):

@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed (make setup REFINE=0)")
 
 sys.path.insert(0, str(Path(__file__).parent))
-from refine_helpers import refine_cfg, scene_file_fixture  # noqa: E402
+from refine_helpers import refine_cfg, same_motion, scene_file_fixture  # noqa: E402
 
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
@@ -71,8 +71,7 @@ def test_a_job_killed_while_writing_its_outputs_writes_them_on_resume(tmp_path, 
     assert res["files"]["amass"] == str(out / "toy.refined.npz")
     assert _refined_files(out) == ["toy.refined.bvh", "toy.refined.npz"]
     assert not list(out.rglob("*.partial")) and not list(out.rglob("*.tmp"))
-    z, zr = np.load(res["files"]["amass"]), np.load(ref["files"]["amass"])  # resumed = uninterrupted
-    assert np.array_equal(z["poses"], zr["poses"]) and np.array_equal(z["trans"], zr["trans"])
+    assert same_motion(res["files"]["amass"], ref["files"]["amass"])  # resumed = uninterrupted
     assert (out / "toy.refined.bvh").read_text() == Path(ref["files"]["bvh"]).read_text()
 
 

@@ -18,7 +18,7 @@ pytest.importorskip("torch", reason="PyTorch (the refine extra) is not installed
 from mocapd.daemon.errors import RecordingError  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from refine_helpers import TINY, refine_cfg, scene_file_fixture  # noqa: E402
+from refine_helpers import TINY, refine_cfg, same_motion, scene_file_fixture  # noqa: E402
 
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
@@ -192,8 +192,7 @@ def test_corrupt_checkpoint_is_reported_and_the_job_restarts_afresh(tmp_path, sc
     assert res["finished"] and res["report"]["iters"] == TINY["iters"]
     assert any(str(ck) in r.getMessage() and "corrupt" in r.getMessage() for r in caplog.records)
     assert (out / "checkpoint.pt.corrupt").read_bytes() == bad  # kept for a look, out of the way
-    a, c = np.load(ref["files"]["amass"]), np.load(res["files"]["amass"])  # a fresh run: the same result
-    assert np.array_equal(a["poses"], c["poses"]) and np.array_equal(a["trans"], c["trans"])
+    assert same_motion(ref["files"]["amass"], res["files"]["amass"])  # a fresh run: the same result
 
 
 def test_checkpoint_of_another_input_restarts_afresh(tmp_path, scene_file, caplog):

@@ -20,7 +20,7 @@ from mocapd.daemon.config import RefineConfig  # noqa: E402
 from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from refine_helpers import refine_cfg, scene_file_fixture  # noqa: E402
+from refine_helpers import refine_cfg, same_motion, scene_file_fixture  # noqa: E402
 
 pytestmark = [pytest.mark.torch, pytest.mark.usefixtures("torch_one_thread")]
 
@@ -312,9 +312,7 @@ def test_sigterm_stops_the_worker_at_the_next_step_and_the_job_resumes_identical
     assert 10 <= step < over["iters"]
     ref = run_job(scene_file, tmp_path / "ref", cfg, overrides=over, show_progress=False)
     RefineWorker(cfg, q).run(once=True)
-    res = q.result(job.id)
-    a, b = np.load(ref["files"]["amass"]), np.load(res["files"]["amass"])
-    assert np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])
+    assert same_motion(ref["files"]["amass"], q.result(job.id)["files"]["amass"])
 
 
 @pytest.mark.slow
@@ -363,8 +361,7 @@ def test_a_stopped_worker_cancels_its_ray_task_and_the_job_resumes(tmp_path, sce
         p.write_text(json.dumps(d))
     RefineWorker(cfg, q, backend=LocalBackend(cfg)).run(once=True)
     ref = run_job(scene_file, tmp_path / "ref", cfg, overrides=over_short, show_progress=False)
-    a, b = np.load(ref["files"]["amass"]), np.load(q.result(job.id)["files"]["amass"])
-    assert np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])
+    assert same_motion(ref["files"]["amass"], q.result(job.id)["files"]["amass"])
 
 
 def test_submit_options_travel_with_the_job(tmp_path, scene_file):

@@ -20,7 +20,7 @@ from mocapd.daemon.errors import MocapError  # noqa: E402
 from mocapd.daemon.refine_queue import RefineQueue, RefineWorker, status_lines  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
-from refine_helpers import refine_cfg, scene_file_fixture  # noqa: E402
+from refine_helpers import refine_cfg, same_motion, scene_file_fixture  # noqa: E402
 
 pytestmark = pytest.mark.torch
 
@@ -86,9 +86,7 @@ def test_interrupted_job_is_resumed_with_identical_results(tmp_path, scene_file)
     partial = run_job(job.input, q.out_dir(job), cfg, overrides=TINY, show_progress=False, stop_at=2)
     assert partial == {"finished": False, "step": 2}
     RefineWorker(cfg, q).run(once=True)
-    res = q.result(job.id)
-    a, b = np.load(ref["files"]["amass"]), np.load(res["files"]["amass"])
-    assert np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])
+    assert same_motion(ref["files"]["amass"], q.result(job.id)["files"]["amass"])
 
 
 @pytest.mark.slow
@@ -120,8 +118,7 @@ def test_foreground_job_resumes_bit_for_bit_after_sigkill(tmp_path, scene_file):
     assert 0 < killed_at < over["iters"]  # really interrupted mid-run
     r = subprocess.run(cmd + ["--out", str(out)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    a, b = np.load(ref["files"]["amass"]), np.load(out / "toy.refined.npz")
-    assert np.array_equal(a["poses"], b["poses"]) and np.array_equal(a["trans"], b["trans"])
+    assert same_motion(ref["files"]["amass"], out / "toy.refined.npz")
 
 
 def test_cli_help_and_status(tmp_path):
