@@ -3,6 +3,7 @@ replay's sinks' e-stop as it does the daemon's. It killed ``mocapd replay`` outr
 default action): no safe-off, an ODrive left in closed loop on its last command, and no
 POSES.npz. A fake ODrive on python-can's virtual bus, in the replay's process, says what it got."""
 
+import contextlib
 import dataclasses
 import signal
 import subprocess
@@ -92,18 +93,31 @@ def _next_state(proc) -> list[str]:
     return line
 
 
-def test_sigusr1_e_stops_a_replay_s_outputs_and_the_replay_goes_on(tmp_path):
+@contextlib.contextmanager
+def _replay_on_a_bus(tmp_path, channel: str, env: dict | None = None):
+    """``mocapd replay --realtime`` of an empty video in a child whose fake ODrive node 3 on
+    the virtual bus ``channel`` says what it gets (``_REPLAY_ON_A_BUS``), writing its poses to
+    p.npz; -> (the child, the poses' path). A child still running at the end is killed."""
     vid = tmp_path / "cam0.mp4"
     vid.write_bytes(b"")
-    (tmp_path / "replay.toml").write_text(CONFIG)
+    (tmp_path / "replay.toml").write_text(CONFIG.replace('"usr1"', f'"{channel}"'))
     script = tmp_path / "run.py"
     tests = Path(__file__).parent
-    script.write_text(_REPLAY_ON_A_BUS.format(tests=str(tests), root=str(tests.parent)))
+    script.write_text(_REPLAY_ON_A_BUS.replace('"usr1"', f'"{channel}"').format(tests=str(tests),
+                                                                               root=str(tests.parent)))
     out = tmp_path / "p.npz"
     proc = subprocess.Popen([sys.executable, str(script), "replay", "-c", str(tmp_path / "replay.toml"), str(vid),
                              "--realtime", "--out-poses", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, env=env)
     try:
+        yield proc, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_sigusr1_e_stops_a_replay_s_outputs_and_the_replay_goes_on(tmp_path):
+    with _replay_on_a_bus(tmp_path, "usr1") as (proc, out):
         assert proc.stdout.readline().split()[:2] == ["state", "8"]  # closed loop at the connect
         assert proc.stdout.readline().strip() == "processing"
         proc.send_signal(signal.SIGUSR1)
@@ -119,9 +133,6 @@ def test_sigusr1_e_stops_a_replay_s_outputs_and_the_replay_goes_on(tmp_path):
         assert proc.poll() is None
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
     assert proc.returncode == 0, stderr
     assert "e-stop (SIGUSR1): actuators off" in stderr
     assert "state 8" not in stdout  # never enabled again, the stop's off included
@@ -155,21 +166,6 @@ def test_a_fast_replay_says_its_hardware_outputs_do_not_follow_the_recorded_timi
             assert "odrive" in said[0] and "--realtime" in said[0]
 
 
-def _start_replay_on_a_bus(tmp_path, channel: str, env: dict):
-    vid = tmp_path / "cam0.mp4"
-    vid.write_bytes(b"")
-    (tmp_path / "replay.toml").write_text(CONFIG.replace('"usr1"', f'"{channel}"'))
-    script = tmp_path / "run.py"
-    tests = Path(__file__).parent
-    script.write_text(_REPLAY_ON_A_BUS.replace('"usr1"', f'"{channel}"').format(tests=str(tests),
-                                                                               root=str(tests.parent)))
-    out = tmp_path / "p.npz"
-    proc = subprocess.Popen([sys.executable, str(script), "replay", "-c", str(tmp_path / "replay.toml"), str(vid),
-                             "--realtime", "--out-poses", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env)
-    return proc, out
-
-
 def test_mocapd_estop_reaches_a_replay_driving_hardware(tmp_path, monkeypatch, capsys):
     """`mocapd estop` talked only to the daemon's control socket: a replay driving an ODrive went
     on commanding it ("no running mocapd", exit 1). A replay with hardware outputs serves a
@@ -182,8 +178,7 @@ def test_mocapd_estop_reaches_a_replay_driving_hardware(tmp_path, monkeypatch, c
 
     run = tmp_path / "run"
     monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(run))
-    proc, out = _start_replay_on_a_bus(tmp_path, "estopsock", {**os.environ, "MOCAPD_RUNTIME_DIR": str(run)})
-    try:
+    with _replay_on_a_bus(tmp_path, "estopsock", {**os.environ, "MOCAPD_RUNTIME_DIR": str(run)}) as (proc, out):
         assert proc.stdout.readline().split()[:2] == ["state", "8"]  # closed loop at the connect
         assert proc.stdout.readline().strip() == "processing"
         assert sorted(p.name for p in run.glob("*.sock")) == [f"replay-{proc.pid}.sock"]
@@ -202,9 +197,6 @@ def test_mocapd_estop_reaches_a_replay_driving_hardware(tmp_path, monkeypatch, c
         assert line[:2] == ["state", "8"], (line, proc.poll())
         proc.send_signal(signal.SIGTERM)
         stdout, stderr = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
     assert proc.returncode == 0, stderr
     assert "e-stop latched (mocapd estop)" in stderr and "e-stop cleared" in stderr, stderr
     assert f"poses: {out}" in stdout
