@@ -1,10 +1,11 @@
 """Dynamixel chain with one silent servo: what its health reads cost the live servos' ticks.
 
 A 6-servo chain at 57600 baud on a pseudo-terminal, answering at wire speed on a simulated
-clock shared with the driver (the tests' ``WireSpeedServoBus``: a Sync Read on the wire for its
-bytes' time, then each servo in turn after the 500 us return delay). One servo is silent (its
-power off) from the start; the sink ticks at ``--rate`` for ``--seconds``, then the servo's power
-comes back (torque off, as after a power loss) and the run goes on until it is enabled again.
+clock shared with the driver (``WireSpeedServoBus``, a fake the tests share in
+tests/outputs_common.py: a Sync Read on the wire for its bytes' time, then each servo in turn
+after the 500 us return delay). One servo is silent (its power off) from the start; the sink
+ticks at ``--rate`` for ``--seconds``, then the servo's power comes back (torque off, as after
+a power loss) and the run goes on until it is enabled again.
 
 Times are on the chain's clock: a tick's duration is what the driver waited in it for the bus
 (its computation is not counted, so the numbers do not move with the machine's load). Prints,
@@ -26,12 +27,13 @@ from pathlib import Path
 
 import numpy as np
 
+# the chain is the tests' fake (tests/outputs_common.py, a helper module, no test module): one
+# simulator for both, until it is a first-class fake of the package that both import
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 
 
 def run_case(rate: float, baud: int, seconds: float, silent: int, chained: bool, n: int = 6) -> dict:
-    from outputs_common import channels, make_pose
-    from test_outputs_dxl_status import WireSpeedServoBus
+    from outputs_common import WireSpeedServoBus, channels, make_pose
 
     from mocapd.daemon.config import OutputConfig
     from mocapd.daemon.sinks import HardwareSink

@@ -10,120 +10,30 @@ chain's ``chained`` is False."""
 
 import logging
 import os
-import select
-import struct
 import sys
-import threading
 import time
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from mocapd.daemon.config import OutputConfig
 from mocapd.daemon.sinks import HardwareSink
-from mocapd.drivers.outputs import dynamixel, hardware
+from mocapd.drivers.outputs import dynamixel
 from mocapd.drivers.outputs.hardware import RETURN_DELAY_S, make_driver
 from mocapd.drivers.outputs.retarget import Retargeter
 
 sys.path.insert(0, str(Path(__file__).parent))
-from outputs_common import channels, make_pose, wait_for  # noqa: E402
+from outputs_common import (  # noqa: E402
+    FakeServoBus,
+    WireSpeedServoBus,
+    channels,
+    make_pose,
+    on_the_chains_clock,
+    wait_for,
+)
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs a pseudo-terminal")
-
-
-class FakeServoBus(threading.Thread):
-    chained = True  # a servo after a silent one in a Sync Read's list answers no more than it
-
-    def __init__(self, ids):
-        super().__init__(daemon=True)
-        self.master, slave = os.openpty()
-        self.port = os.ttyname(slave)
-        self._slave = slave
-        self.ids = list(ids)
-        self.hw_error = dict.fromkeys(self.ids, 0)
-        self.torque = dict.fromkeys(self.ids, 0)
-        self.goals = {i: [] for i in self.ids}
-        self.present = dict.fromkeys(self.ids, 2048)  # counts: 180 degrees
-        self.silent: set[int] = set()
-        # an error in the low bits of the servo's status packets (Protocol 2.0 Error field: 2 =
-        # instruction error, ...): such a status carries no data, its alert bit (7) set all the same
-        # while the servo is in hardware error
-        self.status_error = dict.fromkeys(self.ids, 0)
-        self.sync_reads = 0  # of the health register (Present Position reads: position_reads)
-        self.position_reads = 0
-        self.health_reads: list[tuple[int, int]] = []  # (address, length) of each health read answered
-        self._halt = threading.Event()
-        self.start()
-
-    def run(self):
-        buf = b""
-        while not self._halt.is_set():
-            r, _, _ = select.select([self.master], [], [], 0.02)
-            if not r:
-                continue
-            try:
-                buf += os.read(self.master, 4096)
-            except OSError:
-                return
-            pkts, buf = dynamixel.split_packets(buf)
-            for _, inst, p in pkts:
-                self._handle(inst, p)
-
-    def _handle(self, inst, p):
-        if inst == dynamixel.SYNC_WRITE:
-            addr, n = int.from_bytes(p[:2], "little"), int.from_bytes(p[2:4], "little")
-            for k in range(4, len(p), n + 1):
-                i, data = p[k], p[k + 1:k + 1 + n]
-                if i not in self.torque:
-                    continue
-                if addr == 64:
-                    # a servo in hardware-error state refuses torque on (until rebooted)
-                    self.torque[i] = 0 if self.hw_error[i] else data[0]
-                elif addr == 116:
-                    self.goals[i].append(int.from_bytes(data, "little", signed=True))
-                    if self.torque[i]:
-                        self.present[i] = self.goals[i][-1]
-        elif inst == dynamixel.SYNC_READ and int.from_bytes(p[:2], "little") == 132:
-            self.position_reads += 1
-            for i in p[4:]:
-                if i in self.silent and self.chained:
-                    break
-                if i in self.present and i not in self.silent:
-                    os.write(self.master, dynamixel.status(i, 0, self.present[i].to_bytes(4, "little", signed=True)))
-        elif inst == dynamixel.SYNC_READ:
-            self.sync_reads += 1
-            addr, n = int.from_bytes(p[:2], "little"), int.from_bytes(p[2:4], "little")
-            for i in p[4:]:
-                if i in self.silent and self.chained:
-                    break
-                if i in self.hw_error and i not in self.silent:
-                    alert = dynamixel.ALERT if self.hw_error[i] else 0
-                    self.health_reads.append((addr, n))
-                    if self.status_error[i]:
-                        os.write(self.master, dynamixel.status(i, alert | self.status_error[i]))
-                    else:
-                        os.write(self.master, dynamixel.status(i, alert, self.registers(i, addr, n)))
-
-    def registers(self, i, addr, n):
-        """Servo ``i``'s control table bytes ``addr``..``addr + n - 1``: Torque Enable (64) and
-        Hardware Error Status (70) as the servo has them, the others 0."""
-        regs = {64: self.torque[i], dynamixel.HARDWARE_ERROR_ADDRESS: self.hw_error[i]}
-        return bytes(regs.get(a, 0) for a in range(addr, addr + n))
-
-    def overheat(self, i):
-        self.hw_error[i], self.torque[i] = 1 << 2, 0
-
-    def reboot(self, i):
-        """Servo ``i`` power-cycled: no hardware error, its torque off."""
-        self.hw_error[i], self.torque[i] = 0, 0
-
-    def close(self):
-        self._halt.set()
-        self.join(1)
-        os.close(self.master)
-        os.close(self._slave)
 
 
 @pytest.fixture
@@ -472,105 +382,6 @@ def test_status_reads_off_sends_only(bus):
         s._shutdown(0.1)
 
 
-class WireSpeedServoBus(FakeServoBus):
-    """A chain that answers at ``baud`` on a simulated clock it shares with the driver (put in
-    place of ``hardware.time``): a Sync Read is on the wire for its own bytes' time (10 bits a
-    byte), after what was written ahead of it, then each servo in turn answers after the 500 us factory return delay, its status
-    packet on the wire for its bytes' time.
-
-    Nothing here sleeps or runs in a thread (a starved thread answered late on a loaded machine,
-    and the test measured the scheduler): the clock moves only when the driver sleeps, or a tick's
-    ``dt`` passes (:meth:`sleep`). Before it moves, every byte the driver wrote is read and
-    handled (a Sync Read's replies are scheduled from the time it was sent), and after it moves,
-    every reply due by the new time is in the port's input queue, waited for in real time. So a
-    reply comes exactly when the wire would deliver it, however late the process runs."""
-
-    def __init__(self, ids, baud):
-        self.byte_s = 10.0 / baud
-        self.now = 0.0
-        self.sent = lambda: 0  # the driver's bytes written so far (set once the driver exists)
-        self.received = 0
-        self.replies: list[tuple[float, bytes]] = []  # (due time, status packet)
-        self.wire_free = 0.0  # when the last packet written to the chain has gone out
-        self._rx = b""
-        super().__init__(ids)
-
-    def run(self):  # no thread: the clock drives the chain
-        return
-
-    # the clock: hardware.time's monotonic and sleep
-    def monotonic(self):
-        return self.now
-
-    def sleep(self, dt):
-        self._take_what_was_written()
-        self.now += max(dt, 0.0)
-        self._deliver_due_replies()
-
-    def _take_what_was_written(self, limit_s=10.0):
-        end = time.monotonic() + limit_s
-        while self.received < self.sent():
-            assert time.monotonic() < end, f"the driver's bytes did not reach the fake ({self.received}/{self.sent()})"
-            if select.select([self.master], [], [], 0.05)[0]:
-                data = os.read(self.master, 4096)
-                self.received += len(data)
-                self._rx += data
-        pkts, self._rx = dynamixel.split_packets(self._rx)
-        for _, inst, p in pkts:
-            self._handle(inst, p)
-
-    def _deliver_due_replies(self, limit_s=10.0):
-        due = [pkt for t, pkt in sorted(self.replies, key=lambda r: r[0]) if t <= self.now]
-        if not due:
-            return
-        self.replies = [r for r in self.replies if r[0] > self.now]
-        queued = _input_queue(self._slave)
-        os.write(self.master, b"".join(due))
-        end = time.monotonic() + limit_s
-        while _input_queue(self._slave) < queued + sum(map(len, due)):  # the pty passes bytes on in a worker
-            assert time.monotonic() < end, "the replies did not reach the port's input queue"
-            time.sleep(0.0005)
-
-    def _handle(self, inst, p):
-        # every packet is on the wire for its bytes' time, after what was written ahead of it (a
-        # goal frame before the Sync Read in the same write: the replies start after both)
-        self.wire_free = max(self.now, self.wire_free) + (10 + len(p)) * self.byte_s
-        if inst != dynamixel.SYNC_READ:
-            return super()._handle(inst, p)
-        addr, n, ids = int.from_bytes(p[:2], "little"), int.from_bytes(p[2:4], "little"), list(p[4:])
-        if addr == 132:
-            k, self.position_reads = self.position_reads, self.position_reads + 1
-        else:
-            k, self.sync_reads = self.sync_reads, self.sync_reads + 1
-        t = self.wire_free  # the request itself on the wire
-        for i in ids:
-            if (r := self.reply(k, i, addr, n)) is not None:
-                pkt, late_s = r
-                t += RETURN_DELAY_S + late_s + len(pkt) * self.byte_s
-                self.replies.append((t, pkt))
-            elif self.chained:  # (the next one waits for this one's status packet, which never comes)
-                break
-
-    def reply(self, read_no, i, addr, n):
-        """Servo ``i``'s answer to Sync Read number ``read_no`` (0, 1, ...; Present Position reads
-        counted apart) of ``n`` bytes at ``addr``: (status packet, seconds it answers later than
-        the wire allows), or None: silent. As the base chain: where it is, its error bits."""
-        if i not in self.present or i in self.silent:
-            return None
-        if addr == 132:
-            return dynamixel.status(i, 0, self.present[i].to_bytes(4, "little", signed=True)), 0.0
-        alert = dynamixel.ALERT if self.hw_error[i] else 0
-        self.health_reads.append((addr, n))
-        return dynamixel.status(i, alert, self.registers(i, addr, n)), 0.0
-
-
-def on_the_chains_clock(monkeypatch, bus, driver):
-    """``driver`` reads ``bus``'s simulated clock (``hardware.time``), and the bus takes in what
-    the driver wrote before the clock moves on."""
-    bus.sent = lambda: driver.link.bytes_sent
-    monkeypatch.setattr(hardware, "time", SimpleNamespace(monotonic=bus.monotonic, sleep=bus.sleep))
-
-
 def chain_on_its_clock(monkeypatch, bus, rate_hz):
     """A Dynamixel sink at 57600 baud on ``bus`` (a wire-speed chain, one channel per servo),
     ticked at ``rate_hz`` on the chain's simulated clock: (sink, its config)."""
@@ -579,14 +390,6 @@ def chain_on_its_clock(monkeypatch, bus, rate_hz):
     s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
     on_the_chains_clock(monkeypatch, bus, s.driver)
     return s, cfg
-
-
-def _input_queue(fd):
-    """Bytes waiting in a tty's input queue (what pyserial's in_waiting reads)."""
-    import fcntl
-    import termios
-
-    return struct.unpack("I", fcntl.ioctl(fd, termios.FIONREAD, b"\0\0\0\0"))[0]
 
 
 def test_status_reads_wait_for_the_replies_at_the_factory_baud_rate(monkeypatch):

@@ -241,12 +241,12 @@ def test_odrive_idle_frames_on_estop_match_the_cansimple_layout(request):
 # ------------------------------------------------------- Dynamixel health
 class ScriptedServoBus:
     """The project's fake servo chain at wire speed on its simulated clock (WireSpeedServoBus in
-    tests/test_outputs_dxl_status.py: no thread to be starved on a loaded machine) answering each
+    tests/outputs_common.py: no thread to be starved on a loaded machine) answering each
     Sync Read by a script: ``plan(read_no, id)`` -> None (silent) or (error byte, hardware error
     byte[, seconds it answers later than the wire allows])."""
 
     def __new__(cls, ids, plan):
-        from test_outputs_dxl_status import WireSpeedServoBus
+        from outputs_common import WireSpeedServoBus
 
         from mocapd.drivers.outputs import dynamixel
 
@@ -269,7 +269,7 @@ class ScriptedServoBus:
 
 def dxl_driver(bus, monkeypatch, **kw):
     """A driver on ``bus`` and its simulated clock (the status wait: the default 10 ms of it)."""
-    from test_outputs_dxl_status import on_the_chains_clock
+    from outputs_common import on_the_chains_clock
 
     cfg = OutputConfig(kind="dynamixel", port=bus.port, baudrate=1_000_000, channels=channels("dynamixel", 3),
                        status_period_s=0.5, **kw)

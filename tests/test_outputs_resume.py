@@ -57,7 +57,7 @@ def track(s, n: int, dt: float) -> float:
 # ----------------------------------------------------------------- Dynamixel
 @pytest.fixture
 def dxl():
-    from test_outputs_dxl_status import FakeServoBus
+    from outputs_common import FakeServoBus
 
     b = FakeServoBus([1, 2, 3])
     yield b
@@ -124,7 +124,7 @@ def test_torque_comes_on_where_the_servo_is_not_at_its_old_goal(when):
     as the start). Goal Position is written where the servo is first, then the torque comes
     on: the servo stays where it was. (The fake goes to its goal at once when its torque comes
     on, the worst a firmware may do.)"""
-    from test_outputs_dxl_status import FakeServoBus
+    from outputs_common import FakeServoBus
 
     class ToGoalAtTorqueOn(FakeServoBus):
         def __init__(self, ids):
