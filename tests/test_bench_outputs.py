@@ -1,4 +1,5 @@
-"""bench/outputs.py: every sink at once; its latency column is publish to receipt."""
+"""bench/outputs.py: every sink at once; its latency column is publish to receipt. And
+bench/dxl_silent.py still runs on the tests' fake Dynamixel chain."""
 
 from __future__ import annotations
 
@@ -24,3 +25,15 @@ def test_the_vmc_latency_is_from_publish_to_receipt():
         assert m, rows[sink]
         p50, p99 = map(float, m.groups())
         assert 0 <= p50 <= p99 < 1000, rows[sink]
+
+
+def test_the_dxl_silent_bench_runs_on_the_fake_chain_the_tests_share():
+    """bench/dxl_silent.py drives the wire-speed fake chain of tests/outputs_common.py (which
+    moved there from a test module): a short case of each chain kind still runs, reports the
+    silent servo and enables it again once its power is back."""
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "dxl_silent.py"), "--seconds", "2", "--silent", "6",
+                        "--phases", "1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rows = [row for line in r.stdout.splitlines() if (row := line.split())[1:2] in (["answers"], ["stops"])]
+    assert [row[:2] for row in rows] == [["6", "answers"], ["6", "stops"]], r.stdout
+    assert all(row[6] != "-" and row[9] != "-" for row in rows), r.stdout  # reported; enabled again
