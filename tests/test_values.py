@@ -3,7 +3,14 @@ import pytest
 
 from mocapd.calibration.camera import CameraModel
 from mocapd.drivers.frame import Frame
-from mocapd.fitting.types import SMPL_PARENTS, BodyPose, Keypoints2p5D, Keypoints3D
+from mocapd.fitting.types import (
+    HALPE_26,
+    LR_MIRROR,
+    SMPL_PARENTS,
+    BodyPose,
+    Keypoints2p5D,
+    Keypoints3D,
+)
 
 
 def test_frame_is_frozen_and_checked():
@@ -30,6 +37,26 @@ def test_keypoints_shapes():
     k3 = Keypoints3D(0, np.zeros((26, 3)), np.ones(26), cameras=("a", "b"),
                      uv_px=np.zeros((2, 26, 2)), uv_conf=np.ones((2, 26)))
     assert k3.uv_px.shape == (2, 26, 2)
+
+
+def test_the_left_right_mirror_exchanges_every_l_keypoint_with_its_r_one_by_name():
+    """``LR_MIRROR`` is how calibrate sync (``_frame_scores``) and the moved-camera check
+    (``view_disagreement_px``) read a view labelled the other way round. A pair left out of it
+    (the face's, or the legs') is never scored exchanged: a detector that took the left eye
+    for the right one is seen as a camera out of sync, or a camera moved. Checked against the
+    Halpe-26 names themselves, not the groups the mirror is built from."""
+    index = {name: i for i, name in enumerate(HALPE_26)}
+    pairs = 0
+    for name, i in index.items():
+        if name.startswith("l_"):
+            j = index["r_" + name[2:]]
+            assert LR_MIRROR[i] == j and LR_MIRROR[j] == i, name
+            pairs += 1
+        elif not name.startswith("r_"):
+            assert LR_MIRROR[i] == i, f"{name} (the body's middle) maps to {HALPE_26[LR_MIRROR[i]]}"
+    assert pairs == 11  # eyes, ears, shoulders, elbows, wrists, hips, knees, ankles, both toes, heels
+    np.testing.assert_array_equal(LR_MIRROR[LR_MIRROR], np.arange(len(HALPE_26)))  # its own inverse
+    assert sorted(LR_MIRROR.tolist()) == list(range(len(HALPE_26)))  # a permutation
 
 
 def test_body_pose():
