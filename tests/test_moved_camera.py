@@ -197,6 +197,38 @@ def test_disagreement_is_small_for_agreeing_views_and_large_for_a_moved_one():
         view_disagreement_px(cams[2], uv[2], conf[2], cams[:2], uv[:1], conf[:1])
 
 
+@pytest.mark.parametrize("seen", [
+    ("nose", "l_eye", "r_eye", "l_ear", "r_ear", "head", "neck"),  # a close-up: the head alone
+    ("hip", "l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle", "l_big_toe", "r_big_toe",
+     "l_small_toe", "r_small_toe", "l_heel", "r_heel"),  # the upper body behind a desk
+], ids=["face", "legs"])  # fmt: skip
+def test_a_view_whose_detector_swapped_one_group_alone_is_no_disagreement(seen):
+    """A view whose detector labelled only the eyes and ears (or only the legs) the other way
+    round is no moved camera, each group scored on its own the better way round. Where that
+    group is most of what the view sees (the head alone in a close-up, the legs alone below a
+    desk), leaving it out of the left/right mirror made the swap read as tens of pixels of
+    disagreement: a camera held out of the fusion, or kept out, for a detector's labels.
+    (The swap is built from the keypoints' names, not from the groups the mirror is.)"""
+    from mocapd.fitting.types import HALPE_INDEX
+
+    calib = rig_calibration(3)
+    cams = list(calib.values())
+    uv = np.stack([c.project(BODY) for c in cams])
+    conf = np.full((3, 26), 0.9)
+    only = np.full(26, 0.1)
+    only[[HALPE_INDEX[n] for n in seen]] = 0.9
+    others = (cams[:2], uv[:2], conf[:2])
+    swapped = uv[2].copy()
+    for n in seen:  # every left keypoint the view sees labelled right, and the other way round
+        if n.startswith("l_"):
+            a, b = HALPE_INDEX[n], HALPE_INDEX["r_" + n[2:]]
+            swapped[[a, b]] = swapped[[b, a]]
+    # (taken as labelled, the swapped keypoints are most of the view and far from the body's)
+    assert np.median(np.linalg.norm(swapped - uv[2], axis=1)[only > 0.5]) > 5.0
+    assert view_disagreement_px(cams[2], uv[2], only, *others) < 1e-6
+    assert view_disagreement_px(cams[2], swapped, only, *others) < 1e-6
+
+
 def test_held_out_cameras_are_a_metric_and_a_line_of_mocapd_status():
     from prometheus_client import generate_latest
 
