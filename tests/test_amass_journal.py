@@ -442,6 +442,47 @@ def test_a_disk_with_little_room_takes_what_fits_and_is_retried_slowly(tmp_path,
     np.testing.assert_array_equal(z["timestamps_ns"], [p.timestamp_ns for p in poses])
 
 
+def test_a_disk_that_refuses_the_take_for_long_keeps_its_newest_frames_up_to_the_cap(tmp_path, monkeypatch):
+    """A disk full for longer than MAX_BUFFERED frames (10 min at 60 fps): the take held in
+    memory must stay capped, the oldest frames beyond the cap dropped and counted as ``lost``,
+    so that what reaches the disk once it has room is the newest stretch, joined to what was
+    on it before the refusal (the take's most recent motion, and its end, are what a person
+    stopping a long session wants). Keeping the oldest instead left a hole up to the end."""
+    real = os.write
+    state = {"full": False}
+
+    def write(fd, data):
+        if state["full"]:
+            raise OSError(28, "No space left on device")
+        return real(fd, data)
+
+    monkeypatch.setattr(amass.os, "write", write)
+    monkeypatch.setattr(amass, "FLUSH_S", 0.0)  # every pose tried on the disk at once
+    monkeypatch.setattr(amass, "MAX_BUFFERED", 5)
+    poses = _poses(45)
+    w = AmassWriter(tmp_path / "cap.npz")
+    for p in poses[:30]:
+        w.write(p)
+    assert len(read_journal(w.journal)[1]) == 30  # (on disk)
+    state["full"] = True
+    for p in poses[30:42]:  # 12 poses the disk refuses: 7 beyond the cap
+        with pytest.raises(RecordingError, match="No space left"):
+            w.write(p)
+    assert w.lost == 7 and w.frames == 30 + 5
+    assert [r[0] for r in w._buf] == [p.timestamp_ns for p in poses[37:42]]  # the newest in memory
+    state["full"] = False
+    w.flush_if_due()  # room again: the sink's idle tick (no pose meanwhile) puts them on disk
+    assert w._buf == [] and len(read_journal(w.journal)[1]) == 35 and w.lost == 7
+    for p in poses[42:]:
+        w.write(p)
+    w.close()
+    z = np.load(tmp_path / "cap.npz")
+    kept = poses[:30] + poses[37:]
+    np.testing.assert_array_equal(z["timestamps_ns"][~z["filled"]], [p.timestamp_ns for p in kept])
+    np.testing.assert_allclose(z["trans"][~z["filled"]][:, 2], [p.trans_m[2] for p in kept])  # (z counts the poses)
+    assert w.frames == len(kept) == int((~z["filled"]).sum()) and w.lost == 7
+
+
 def test_a_journal_with_bad_header_values_is_refused_not_fatal(tmp_path, capsys):
     good = _crashed_take(tmp_path, 5)
     bad = tmp_path / "take-9.npz.partial"
