@@ -1,5 +1,6 @@
 """VMC over OSC, the WebSocket stream, BVH and AMASS npz."""
 
+import contextlib
 import json
 import socket
 import sys
@@ -1293,6 +1294,68 @@ def test_a_full_disk_keeps_the_bvh_take_in_one_whole_file(tmp_path):
             np.testing.assert_allclose(got[name], p.joints_m[j], atol=2e-5)
     assert r.stderr.count("File too large") == 1, r.stderr  # the refusal, once
     assert r.stderr.count("writable again") == 1, r.stderr
+
+
+@pytest.mark.parametrize("refused", ["writes", "create"])
+def test_a_bvh_take_the_disk_refuses_for_long_keeps_its_newest_frames_up_to_the_cap(tmp_path, monkeypatch, refused):
+    """A disk that refuses the take for longer than MAX_BUFFERED frames (10 min at 60 fps):
+    its writes refused (full), or the file not even created (its folder a file, gone, or read
+    only: the poses wait for the skeleton's file). Memory stays capped, the oldest frames beyond
+    the cap dropped and counted as ``lost``, and once the disk takes the take again the file
+    holds what came before the refusal and the newest stretch after it, its ``Frames:`` field
+    and the frame count the sink reports (the writer's ``frames``) agreeing with it. Keeping the oldest instead left a hole up to
+    the take's end."""
+    from mocapd.daemon.errors import RecordingError
+    from mocapd.drivers.outputs import bvh
+
+    monkeypatch.setattr(bvh, "MAX_BUFFERED", 5)
+    monkeypatch.setattr(bvh, "RETRY_S", 0.0)  # every pose tried on the disk at once
+    real = bvh.os.write
+    full = {"on": False}
+
+    def write(fd, data):
+        if full["on"]:
+            raise OSError(28, "No space left on device")
+        return real(fd, data)
+
+    monkeypatch.setattr(bvh.os, "write", write)
+    rng = np.random.default_rng(4)
+    poses = [make_pose(random_pose_aa(rng), trans=(0.0, 0.9, 0.01 * k), t_ns=round(k * 1e9 / 60)) for k in range(25)]
+    if refused == "create":
+        (tmp_path / "takes").write_text("a file where the folder should be\n")
+        w = bvh.BvhWriter(tmp_path / "takes" / "take.bvh", fps=60, settle=3)
+        before = []  # nothing reached the disk before the refusal
+        refused_poses, after = poses[:12], poses[12:15]
+    else:
+        w = bvh.BvhWriter(tmp_path / "take.bvh", fps=60, settle=2)
+        for p in poses[:10]:
+            w.write(p)
+        before = poses[:9]  # (the latest pose's frame waits for a later one: the grid)
+        refused_poses, after = poses[10:22], poses[22:25]
+        full["on"] = True
+    for p in refused_poses:  # 12 poses the disk refuses: 7 beyond the cap
+        with contextlib.suppress(RecordingError):
+            w.write(p)
+    assert w.lost == 7 and w.buffered == 5 and w.frames == len(before) + (5 if refused == "writes" else 0)
+    if refused == "create":
+        assert [t for t, _, _ in w._pending] == [p.timestamp_ns for p in poses[7:12]]  # the newest in memory
+        (tmp_path / "takes").unlink()  # room again
+        kept = poses[7:15]
+    else:  # the newest frames in memory (a frame line starts with the root's position: the pelvis)
+        np.testing.assert_allclose([np.array(line.split(), float)[:3] for line in w._buf],
+                                   [p.joints_m[0] for p in poses[16:21]], atol=2e-5)
+        full["on"] = False  # room again
+        kept = before + poses[16:25]
+    w.flush(last=False)  # (the sink's periodic flush: what waits goes on disk)
+    assert w.buffered == 0 and w.lost == 7
+    for p in after:
+        w.write(p)
+    w.close()
+    text = w.path.read_text()
+    joints, _, rows = parse_bvh(text)
+    assert len(rows) == len(kept) == w.frames and f"Frames: {len(kept):010d}" in text
+    for p, row in zip(kept, rows, strict=True):
+        np.testing.assert_allclose(bvh_fk(joints, row)["pelvis"], p.joints_m[0], atol=2e-5)
 
 
 def test_poses_after_a_clock_that_went_back_are_kept_not_merged_away(tmp_path):
