@@ -336,6 +336,42 @@ def test_a_silent_servo_is_reported_after_status_misses_reads_and_the_others_go_
         s._shutdown(0.1)
 
 
+def test_a_silent_servo_that_answers_again_under_an_e_stop_is_no_longer_reported(bus):
+    """A servo reported silent (its cable out, its power off) answers again while the e-stop
+    holds the chain's torque off (a person at the rig has plugged it back in): its report must
+    end there. The reconnect that follows enables nothing under the latch (an enable clears the
+    silent servos' reports too, which hid a report left behind after a return without an
+    e-stop), so the sink's device_fault and mocapd status would go on naming it silent, and
+    every health read would find it "back" again, for as long as the e-stop held. Another
+    servo's own fault (a hardware error) stays reported, and nothing switches a torque on."""
+    bus.silent.add(3)
+    s = sink_on(bus, status_misses=3, status_timeout_ms=100.0)
+    try:
+        t = run(s, 0.0, 0.3)
+        bus.overheat(1)
+        t = run(s, t, 1.0)  # health reads at 0.5 (id 1's error) and 1.0 (id 3's third miss)
+        assert set(s.driver.device_faults) == {1, ("silent", 3)}, s.driver.device_faults
+        s.estop("test")
+        t = run(s, t, 0.3)
+        assert wait_for(lambda: set(bus.torque.values()) == {0})
+        bus.silent.clear()  # plugged in again
+        for _ in range(300):  # (at most 3 s of the sink's clock: a health read every 0.5 s)
+            if "id 3 answers again" in (s.last_error or ""):
+                break
+            t = run(s, t, 0.01)
+        assert "id 3 answers again" in (s.last_error or ""), (s.last_error, s.stats())
+        t = run(s, t, 1.1)  # the reconnect (its safe-off), and two health reads on it
+        assert set(s.driver.device_faults) == {1}, s.driver.device_faults
+        st = s.stats()
+        assert st["connected"], s.last_error
+        assert st["device_fault"].startswith("Dynamixel id 1: hardware error (overheating)"), st["device_fault"]
+        assert "id 3" not in st["device_fault"] and "id 3" not in _status_of(s)
+        assert "id 1: hardware error" in _status_of(s)
+        assert st["reconnects"] == 1 and bus.torque == {1: 0, 2: 0, 3: 0}  # (one reconnect; no enable)
+    finally:
+        s._shutdown(0.1)
+
+
 def test_a_chain_of_which_no_servo_answers_is_a_fault(bus):
     bus.silent.update({1, 2, 3})
     s = sink_on(bus, status_misses=3)
