@@ -528,6 +528,35 @@ def test_one_silent_cubemars_motor_is_reported_and_the_others_go_on(ak, caplog):
         assert st["device_fault"] == "" and all(ak.motor_mode.values())
 
 
+def test_a_silent_cubemars_motor_that_answers_again_leaves_the_faults_at_once_and_the_others_stay(ak):
+    """A motor reported silent that answers again (its power back) is out of the sink's
+    device_fault from the tick that hears it, while the sink waits out its back-off to
+    reconnect (and for as long as that reconnect fails): the status named it silent beside
+    the error saying it answers again, until a reconnect's enter motor mode happened to clear
+    every report. Another motor's own fault (its error code) stays reported meanwhile."""
+    with _cubemars_on(ak, reply_timeout_s=0.5, mit_reply_status=True) as (s, run):
+        run(30)
+        with ak.lock:
+            ak.error[1] = 1  # motor 1 over temperature: its own fault, the link goes on
+        ak.power(2, False)
+        run(80)
+        assert set(s.driver.device_faults) == {("error", 1), ("silent", 2)}, s.driver.device_faults
+        assert s.connected and s.stats()["reconnects"] == 0, s.last_error
+        ak.power(2, True)
+        for _ in range(100):  # (at most 1 s of the sink's clock; it answers the next command)
+            if "CubeMars motor 2 answers again" in (s.last_error or ""):
+                break
+            run(1)
+        assert "CubeMars motor 2 answers again" in (s.last_error or ""), s.last_error
+        assert not s.connected  # (the reconnect that enters motor mode waits for its back-off)
+        assert set(s.driver.device_faults) == {("error", 1)}, s.driver.device_faults
+        st = s.stats()
+        assert st["device_fault"].startswith("CubeMars motor 1: error code 1 (over temperature)"), st["device_fault"]
+        assert "motor 2" not in st["device_fault"]
+        run(60)
+        assert s.stats()["reconnects"] == 1 and all(ak.motor_mode.values()), s.last_error
+
+
 def test_a_cubemars_motor_off_at_the_start_is_reported_and_entered_once_it_answers(ak):
     """A motor without power at the connection answers no enter motor mode: reported, the other
     goes on; powered, it answers the commands in rest mode (ignoring them): one reconnect
