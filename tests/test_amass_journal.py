@@ -442,12 +442,16 @@ def test_a_disk_with_little_room_takes_what_fits_and_is_retried_slowly(tmp_path,
     np.testing.assert_array_equal(z["timestamps_ns"], [p.timestamp_ns for p in poses])
 
 
-def test_a_disk_that_refuses_the_take_for_long_keeps_its_newest_frames_up_to_the_cap(tmp_path, monkeypatch):
+@pytest.mark.parametrize("back_by", ["idle flush", "next pose"])
+def test_a_disk_that_refuses_the_take_for_long_keeps_its_newest_frames_up_to_the_cap(tmp_path, monkeypatch, back_by):
     """A disk full for longer than MAX_BUFFERED frames (10 min at 60 fps): the take held in
     memory must stay capped, the oldest frames beyond the cap dropped and counted as ``lost``,
     so that what reaches the disk once it has room is the newest stretch, joined to what was
     on it before the refusal (the take's most recent motion, and its end, are what a person
-    stopping a long session wants). Keeping the oldest instead left a hole up to the end."""
+    stopping a long session wants). Keeping the oldest instead left a hole up to the end.
+    The room may come back at the sink's idle flush or with the next pose, which finds memory
+    full: the cap comes after the disk's turn, so no held frame is dropped for it (capping
+    first lost one more)."""
     real = os.write
     state = {"full": False}
 
@@ -471,8 +475,9 @@ def test_a_disk_that_refuses_the_take_for_long_keeps_its_newest_frames_up_to_the
     assert w.lost == 7 and w.frames == 30 + 5
     assert [r[0] for r in w._buf] == [p.timestamp_ns for p in poses[37:42]]  # the newest in memory
     state["full"] = False
-    w.flush_if_due()  # room again: the sink's idle tick (no pose meanwhile) puts them on disk
-    assert w._buf == [] and len(read_journal(w.journal)[1]) == 35 and w.lost == 7
+    if back_by == "idle flush":
+        w.flush_if_due()  # room again: the sink's idle tick (no pose meanwhile) puts them on disk
+        assert w._buf == [] and len(read_journal(w.journal)[1]) == 35 and w.lost == 7
     for p in poses[42:]:
         w.write(p)
     w.close()

@@ -1296,15 +1296,19 @@ def test_a_full_disk_keeps_the_bvh_take_in_one_whole_file(tmp_path):
     assert r.stderr.count("writable again") == 1, r.stderr
 
 
+@pytest.mark.parametrize("back_by", ["periodic flush", "next pose"])
 @pytest.mark.parametrize("refused", ["writes", "create"])
-def test_a_bvh_take_the_disk_refuses_for_long_keeps_its_newest_frames_up_to_the_cap(tmp_path, monkeypatch, refused):
+def test_a_bvh_take_the_disk_refuses_for_long_keeps_its_newest_frames_up_to_the_cap(tmp_path, monkeypatch, refused,
+                                                                                     back_by):
     """A disk that refuses the take for longer than MAX_BUFFERED frames (10 min at 60 fps):
     its writes refused (full), or the file not even created (its folder a file, gone, or read
     only: the poses wait for the skeleton's file). Memory stays capped, the oldest frames beyond
     the cap dropped and counted as ``lost``, and once the disk takes the take again the file
     holds what came before the refusal and the newest stretch after it, its ``Frames:`` field
     and the frame count the sink reports (the writer's ``frames``) agreeing with it. Keeping the oldest instead left a hole up to
-    the take's end."""
+    the take's end. The room may come back at the sink's periodic flush or with the next pose,
+    which finds memory full: the cap comes after the disk's turn, so no held frame is dropped
+    for it (capping first lost one more)."""
     from mocapd.daemon.errors import RecordingError
     from mocapd.drivers.outputs import bvh
 
@@ -1346,8 +1350,9 @@ def test_a_bvh_take_the_disk_refuses_for_long_keeps_its_newest_frames_up_to_the_
                                    [p.joints_m[0] for p in poses[16:21]], atol=2e-5)
         full["on"] = False  # room again
         kept = before + poses[16:25]
-    w.flush(last=False)  # (the sink's periodic flush: what waits goes on disk)
-    assert w.buffered == 0 and w.lost == 7
+    if back_by == "periodic flush":
+        w.flush(last=False)  # (what waits goes on disk)
+        assert w.buffered == 0 and w.lost == 7
     for p in after:
         w.write(p)
     w.close()

@@ -387,13 +387,15 @@ class AmassWriter:
         self.span_ns = self.span_with(int(pose.timestamp_ns))
         self._t_last = int(pose.timestamp_ns)
         self.frames += 1
-        drop = drop_oldest(self._buf, MAX_BUFFERED)
-        self.lost += drop
-        self.frames -= drop
-        if len(self._buf) >= FLUSH_FRAMES and not self._failing:
-            self.flush()
-        else:
-            self.flush_if_due()
+        try:
+            if len(self._buf) >= FLUSH_FRAMES and not self._failing:
+                self.flush()
+            else:
+                self.flush_if_due()
+        finally:  # (the cap after the disk's turn: a disk with room again takes them all, none lost)
+            drop = drop_oldest(self._buf, MAX_BUFFERED)
+            self.lost += drop
+            self.frames -= drop
         return True
 
     def span_with(self, t_ns: int) -> int:

@@ -259,10 +259,12 @@ class BvhWriter:
             self._angles = motion_angles(aa, self._angles)  # on from the frame before
             self._buf.append(motion_line(aa, root, self._angles).encode("ascii"))
             self.frames += 1
-        drop = drop_oldest(self._buf, MAX_BUFFERED)
-        self.lost += drop
-        self.frames -= drop
-        self._drain()  # written as it goes (while the disk refuses: every RETRY_S)
+        try:
+            self._drain()  # written as it goes (while the disk refuses: every RETRY_S)
+        finally:  # (the cap after the disk's turn: a disk with room again takes them all, none lost)
+            drop = drop_oldest(self._buf, MAX_BUFFERED)
+            self.lost += drop
+            self.frames -= drop
 
     def write(self, pose) -> bool:
         if not pose.is_finite() or not np.isfinite(pose.joints_m).all():
@@ -274,10 +276,11 @@ class BvhWriter:
             if len(self._offsets) < self.settle:
                 self._offsets.append(rest_offsets(aa, J, pose.scale) * pose.scale)
             self._pending.append((t, aa, J))
-            # (the file cannot be created: a read-only folder; not counted in frames yet)
-            self.lost += drop_oldest(self._pending, MAX_BUFFERED)
-            if len(self._pending) >= self.settle:
-                self._create()
+            try:
+                if len(self._pending) >= self.settle:
+                    self._create()
+            finally:  # (the file cannot be created: a read-only folder; not counted in frames yet)
+                self.lost += drop_oldest(self._pending, MAX_BUFFERED)
         else:
             self._emit(t, aa, J[0])
         return True
