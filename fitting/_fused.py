@@ -155,9 +155,10 @@ def pack_frame(X, wq3, has3, views, w_2d, w_pose, shape_mu, shape_prec, w_temp, 
     X (26, 3), wq3 (26,) sqrt L3D weights (0 = unused), views = (Ks, Rs, ts, uvs, vconf)
     stacked, the shape prior ``(beta - mu)^T prec (beta - mu)`` (mu (B,), prec (B, B); the
     paper's ``w_shape |beta|^2`` is mu = 0, prec = w_shape I), th_prev (72,), bfix (B,) the
-    fixed betas (when the shape is not fitted)."""
-    fx = np.concatenate([np.ravel(X), wq3, np.ravel(th_prev), np.ravel(bfix),
-                         [float(has3), float(temporal), w_2d, w_pose, 0.0, w_temp],
+    fixed betas (when the shape is not fitted), w_temp the temporal weight of each pose
+    parameter (a number or (72,))."""
+    fx = np.concatenate([np.ravel(X), wq3, np.ravel(th_prev), np.broadcast_to(w_temp, (_NT,)), np.ravel(bfix),
+                         [float(has3), float(temporal), w_2d, w_pose, 0.0, 0.0],
                          np.ravel(shape_mu), np.ravel(shape_prec)])  # fmt: skip
     Ks, Rs, ts, uvs, vconf = views
     nv = Ks.shape[0]
@@ -173,8 +174,9 @@ def _frame(ti, tf, fx, fv):
     X = fx[:78].reshape(26, 3)
     wq3 = fx[78:104]
     th_prev = fx[104:176]
-    bfix = fx[176 : 176 + nb]
-    o = 176 + nb
+    w_temp = fx[176:248]
+    bfix = fx[248 : 248 + nb]
+    o = 248 + nb
     has3 = fx[o] != 0.0
     temporal = fx[o + 1] != 0.0
     nv = fv.shape[0] // _VIEW
@@ -187,7 +189,7 @@ def _frame(ti, tf, fx, fv):
     mu = fx[o + 6 : o + 6 + nb]
     prec = fx[o + 6 + nb : o + 6 + nb + nb * nb].reshape(nb, nb)
     return (_tables(ti, tf), bfix, X, wq3, has3, Ks, Rs, ts, uvs, vconf, fx[o + 2], fx[o + 3],
-            mu, prec, fx[o + 5], th_prev, temporal)  # fmt: skip
+            mu, prec, w_temp, th_prev, temporal)  # fmt: skip
 
 
 @njit
@@ -256,7 +258,7 @@ def _add_jtb(H, Jk, Bk, cols, nc):
 def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
     """Cost of the refinement at x; mode 0: cost only, 1: + g = J^T r (H untouched),
     2: + H = J^T J (damping-free normal equations, all terms). ``fr`` = (tabs, bfix, X, wq3,
-    has3, Ks, Rs, ts, uvs, vconf, w_2d, w_pose, mu, prec, w_temp, th_prev, temporal): the
+    has3, Ks, Rs, ts, uvs, vconf, w_2d, w_pose, mu, prec, w_temp (72,), th_prev, temporal): the
     Refiner's tables and the frame's data. kp_out (26, 3), gj_out (24, 3): model-space
     keypoints and joints at x. -> (cost, prior active (23,) bool)."""
     (tabs, bfix, X, wq3, has3, Ks, Rs, ts, uvs, vconf, w_2d, w_pose, mu, prec, w_temp, th_prev,
@@ -373,7 +375,7 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
     if temporal:
         for i in range(_NT):
             d_ = x[i] - th_prev[i]
-            cost += w_temp * d_ * d_
+            cost += w_temp[i] * d_ * d_
     if not jac:
         return cost, act
     g[:] = 0.0
@@ -545,9 +547,9 @@ def _evaluate(x, mode, fr, H, g, kp_out, gj_out):
                     H[_NT + i, _NT + j] += prec[i, j]
     if temporal:
         for i in range(_NT):
-            g[i] += w_temp * (x[i] - th_prev[i])
+            g[i] += w_temp[i] * (x[i] - th_prev[i])
             if mode == 2:
-                H[i, i] += w_temp
+                H[i, i] += w_temp[i]
     return cost, act
 
 

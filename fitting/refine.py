@@ -8,7 +8,8 @@ Minimises over pose theta (24, 3), shape beta (B,), scale s and translation t::
 - ``L2D = sum_views sum_k c_vk |proj_v(s kp_k + t) - u_vk|^2`` (pixels; ``proj_v`` the
   pinhole ``K [R | t]`` of view v, the observed points undistorted first);
 - ``L_pose``: the open joint-limit prior of :mod:`mocapd.fitting.prior`;
-- ``L_shape = |beta|^2``; ``L_temp = |theta - theta_prev|^2`` (streaming).
+- ``L_shape = |beta|^2``; ``L_temp = |theta - theta_prev|^2`` (streaming; ``w_temporal`` a
+  number, or one weight per pose parameter (72,): ``sum_i w_i (theta_i - theta_prev_i)^2``).
 
 All terms are sums of squared residuals; their Jacobians are analytic
 (:class:`~mocapd.fitting.kinematics.Kinematics` for the kinematic chain,
@@ -245,12 +246,18 @@ class Refiner:
 
     def __init__(self, body, kin: Kinematics | None = None, prior: PosePrior | None = None,
                  w_2d: float = 1.0, w_3d: float = 500.0, w_pose: float = 5.0,
-                 w_shape: float = 4.78, w_temporal: float = 0.0, fit_shape: bool = True,
+                 w_shape: float = 4.78, w_temporal: float | np.ndarray = 0.0, fit_shape: bool = True,
                  frozen_joints=None, warm: str | None = "all") -> None:  # fmt: skip
         self.kin = kin or Kinematics(body)
         self.prior = prior or PosePrior()
         self.w_2d, self.w_3d, self.w_pose = float(w_2d), float(w_3d), float(w_pose)
-        self.w_shape, self.w_temporal = float(w_shape), float(w_temporal)
+        self.w_shape = float(w_shape)
+        # the temporal weight of each pose parameter (a number: the same for all; streaming
+        # weighs the ankles and feet more, StreamingFitter.temporal_weights)
+        self.w_temporal = np.broadcast_to(np.asarray(w_temporal, dtype=np.float64), (_NT,)).copy()
+        if not (np.isfinite(self.w_temporal).all() and (self.w_temporal >= 0).all()):
+            raise ValueError(f"w_temporal must be finite and >= 0, got {w_temporal!r}")
+        self._temporal = bool(self.w_temporal.any())
         self.fit_shape = bool(fit_shape)
         self.nb = self.kin.n_betas
         nb = self.nb if self.fit_shape else 0
@@ -441,10 +448,10 @@ class Refiner:
             cost += float(db @ pdb)
         elif self.fit_shape and self.w_shape > 0:
             cost += self.w_shape * float(betas @ betas)
-        temporal = fd.theta_prev is not None and self.w_temporal > 0
+        temporal = fd.theta_prev is not None and self._temporal
         if temporal:
             dth = x[:_NT] - np.asarray(fd.theta_prev, np.float64).ravel()
-            cost += self.w_temporal * float(dth @ dth)
+            cost += float(dth @ (self.w_temporal * dth))
         if not jac:
             return cost, None, None
         if self.w_pose > 0:
@@ -523,7 +530,7 @@ class Refiner:
             c = (views, xc, wq3, vk)
             fd._fused_cache = c
         _, xc, wq3, vk = c
-        temporal = fd.theta_prev is not None and self.w_temporal > 0
+        temporal = fd.theta_prev is not None and self._temporal
         th_prev = carray(fd.theta_prev).ravel() if temporal else np.zeros(_NT)
         bfix = np.zeros(self.nb) if betas_fixed is None else betas_fixed
         sp = fd.shape_prior

@@ -13,11 +13,15 @@ from mocapd.fitting.prior import sample_limited_poses
 from mocapd.fitting.refine import FitState, FrameData, Refiner, View
 from mocapd.fitting.rotations import rotvec_to_rotmat
 
+#: a temporal weight per pose parameter, all different (streaming weighs the ankles and feet
+#: more: streaming.temporal_weights), so every check below sees each parameter's own weight
+TEMPORAL_W = np.random.default_rng(5).uniform(0.5, 4.0, 72)
+
 
 @pytest.fixture(scope="module")
 def refs(toy):
     kama = Kama(toy)
-    return kama, {fs: Refiner(toy, kin=kama.kin, w_temporal=1.0, w_2d=1e-3, fit_shape=fs)
+    return kama, {fs: Refiner(toy, kin=kama.kin, w_temporal=TEMPORAL_W, w_2d=1e-3, fit_shape=fs)
                   for fs in (True, False)}  # fmt: skip
 
 
