@@ -47,7 +47,7 @@ from mocapd.fitting.kama import Kama, sanitize
 from mocapd.fitting.kinematics import FKState
 from mocapd.fitting.refine import FitState, FrameData, Refiner, View
 from mocapd.fitting.rotations import NEAREST_MAX_ANGLE
-from mocapd.fitting.types import N_JOINTS, N_KP, BodyPose, Keypoints3D
+from mocapd.fitting.types import N_JOINTS, N_KP, SMPL_JOINTS, BodyPose, Keypoints3D
 
 __all__ = ["StreamingFitter", "MIN_KEYPOINTS", "OUTLIER_M", "REINIT_RMS_M", "MAX_COORD_M", "UNSEEN_LEVER_M",
            "usable_keypoints", "unseen_joints", "views_for", "compiles_running", "wait_for_compiles"]
@@ -210,6 +210,26 @@ def unseen_joints(kin) -> np.ndarray:
     return np.nonzero(lever < UNSEEN_LEVER_M)[0]
 
 
+#: the joints whose temporal weight is ``w_temporal_feet`` times the others' (temporal_weights)
+FEET_JOINTS = tuple(SMPL_JOINTS.index(n) for n in ("l_ankle", "r_ankle", "l_foot", "r_foot"))
+
+
+def temporal_weights(cfg) -> np.ndarray:
+    """The temporal term's weight of each pose parameter (72,): ``cfg.w_temporal``, and
+    ``cfg.w_temporal * cfg.w_temporal_feet`` for the ankles and feet (:data:`FEET_JOINTS`).
+
+    Their toe and heel keypoints are the nearest to the joints they turn (the open body's toes
+    move 9 cm a radian of the foot, a shank 40 cm), so the keypoints' noise turns them the
+    most of the refined joints: on the Pose2Sim demo's two views (cam01 + cam02) the feet
+    turned 9.2 / 7.7 degrees a frame median, the ankles 8.5 / 7.9, with a pull of 1; at 4,
+    6.0 / 6.3 and 6.8 / 6.6, the held-out views' errors within 0.3 px (docs/fitting.md,
+    "The ankles' and feet's temporal weight")."""
+    w = np.full(N_JOINTS * 3, float(cfg.w_temporal))
+    for j in FEET_JOINTS:
+        w[3 * j : 3 * j + 3] *= float(cfg.w_temporal_feet)
+    return w
+
+
 def views_for(kp: Keypoints3D, cameras: dict | None, gate_frac: float = 0.03,
               min_conf: float = 0.0) -> list[View]:  # fmt: skip
     """The L2D views of a frame: each camera of ``kp.cameras`` with a CameraModel in
@@ -335,7 +355,7 @@ class StreamingFitter:
         #: joints the refinement leaves where each frame starts them (:func:`unseen_joints`)
         self.unseen_joints = unseen_joints(self.kama.kin)
         kw = dict(kin=self.kama.kin, w_2d=c.w_2d, w_3d=c.w_3d, w_pose=c.w_pose, w_shape=c.w_shape,
-                  w_temporal=c.w_temporal, warm=None, frozen_joints=self.unseen_joints)  # fmt: skip
+                  w_temporal=temporal_weights(c), warm=None, frozen_joints=self.unseen_joints)  # fmt: skip
         self.refiner = Refiner(self.body, fit_shape=c.fit_shape, **kw)
         self._refiner_fixed = Refiner(self.body, fit_shape=False, **kw) if c.fit_shape else None
         self.shape_frames = int(SHAPE_FRAMES if shape_frames is None else shape_frames)
@@ -379,7 +399,7 @@ class StreamingFitter:
         c = self.cfg
         if c.iters > 0:
             kw = dict(kin=kin, w_2d=c.w_2d, w_3d=c.w_3d, w_pose=c.w_pose, w_shape=c.w_shape,
-                      w_temporal=c.w_temporal, warm=c.solver, frozen_joints=self.unseen_joints)  # fmt: skip
+                      w_temporal=temporal_weights(c), warm=c.solver, frozen_joints=self.unseen_joints)  # fmt: skip
             Refiner(self.body, fit_shape=c.fit_shape, **kw)
         kin.forward(np.zeros((N_JOINTS, 3)))
 

@@ -526,17 +526,15 @@ def test_a_reinit_is_kept_by_the_frames_loss_not_its_keypoint_rms():
     assert max(heads) < 45, heads
 
 
-def test_wrists_and_hands_that_no_keypoint_turns_do_not_swing_with_the_noise():
-    """The wrist and hand joints turn no Halpe-26 keypoint by more than ~2 cm a radian (the
-    open body's wrist keypoint sits that close to the wrist joint; the twist moves none):
-    1 cm of keypoint noise is 0.5 rad of them, so fitted they swung between nearly equally
-    good fits from frame to frame (the Pose2Sim demo's two views: the left wrist the joint
-    that turned the most on a quarter of the frames). Two views, a still person, keypoint
-    noise: the wrists and hands stay where KAMA leaves them (rest), the rest is fitted."""
+def _still_person_on_two_views(cfg, seed=3):
+    """A still person (the open body, the wrists and hands turned) seen by two 1080p cameras
+    60 deg apart, 3.5 m away, 30 frames with 1 cm of 3D and 3 px of 2D keypoint noise, fitted
+    by a StreamingFitter with ``cfg`` -> (fitter, each joint's turn a frame in degrees (29, 24),
+    the fitted keypoints' mean error a frame in metres)."""
     from mocapd.fitting import load_body_model
 
     body = load_body_model("open")
-    rng = np.random.default_rng(3)
+    rng = np.random.default_rng(seed)
     th, trans = _motion(1, seed=5)
     th, trans = th[0], trans[0]
     th[20:24] = [[0.3, -0.2, 0.4], [-0.3, 0.2, -0.4], [0.1, 0.2, 0.0], [0.0, -0.2, 0.1]]
@@ -545,8 +543,7 @@ def test_wrists_and_hands_that_no_keypoint_turns_do_not_swing_with_the_noise():
     R1 = rotvec_to_rotmat(np.array([0.0, np.pi / 3, 0.0]))
     cams = {n: CameraModel(n, K=[[1400, 0, 960], [0, 1400, 540], [0, 0, 1]], dist=np.zeros(5), size_wh=(1920, 1080),
                            R=R, t=trans - R @ trans) for n, R in (("c0", np.eye(3)), ("c1", R1))}  # fmt: skip
-    f = StreamingFitter(body, FittingConfig(iters=5, solver="lm", fit_shape=False))
-    np.testing.assert_array_equal(f.unseen_joints, [20, 21, 22, 23])  # the feet (toes 9 cm/rad) are fitted
+    f = StreamingFitter(body, cfg)
     fitted, errs = [], []
     for t in range(30):
         x = xyz + rng.normal(0, 0.01, xyz.shape)
@@ -558,5 +555,40 @@ def test_wrists_and_hands_that_no_keypoint_turns_do_not_swing_with_the_noise():
         errs.append(np.linalg.norm(p.keypoints_m - xyz, axis=1).mean())
     q = rotvec_to_quat(np.array(fitted))
     step = np.degrees(2 * np.arccos(np.clip(np.abs((q[1:] * q[:-1]).sum(-1)), 0, 1)))  # (29, 24)
+    return f, step, np.array(errs)
+
+
+def test_wrists_and_hands_that_no_keypoint_turns_do_not_swing_with_the_noise():
+    """The wrist and hand joints turn no Halpe-26 keypoint by more than ~2 cm a radian (the
+    open body's wrist keypoint sits that close to the wrist joint; the twist moves none):
+    1 cm of keypoint noise is 0.5 rad of them, so fitted they swung between nearly equally
+    good fits from frame to frame (the Pose2Sim demo's two views: the left wrist the joint
+    that turned the most on a quarter of the frames). Two views, a still person, keypoint
+    noise: the wrists and hands stay where KAMA leaves them (rest), the rest is fitted."""
+    f, step, errs = _still_person_on_two_views(FittingConfig(iters=5, solver="lm", fit_shape=False))
+    np.testing.assert_array_equal(f.unseen_joints, [20, 21, 22, 23])  # the feet (toes 9 cm/rad) are fitted
     assert np.median(step[:, 20:24], axis=0).max() < 1.0, np.median(step, 0)  # each of them (was 4-10 deg)
     assert np.mean(errs[5:]) < 0.02, errs  # the body still follows its keypoints
+
+
+def test_the_ankles_and_feet_are_pulled_harder_towards_the_previous_pose():
+    """The ankles' and feet's toe and heel keypoints are the nearest to the joints they turn,
+    so keypoint noise turns them the most of the fitted joints (the Pose2Sim demo's two views:
+    8-9 degrees a frame median with one temporal weight for every joint). Their temporal
+    weight is ``w_temporal_feet`` (4) times the others': a still person's ankles and feet turn
+    less from frame to frame than with 1 (their median turn by a quarter or more), the other
+    joints' weights and the fit to the keypoints as before."""
+    from mocapd.fitting.streaming import FEET_JOINTS, temporal_weights
+
+    cfg = FittingConfig(iters=5, solver="lm", fit_shape=False)
+    assert cfg.w_temporal_feet == 4.0
+    w = temporal_weights(cfg.model_copy(update={"w_temporal": 2.0})).reshape(24, 3)
+    assert (w[list(FEET_JOINTS)] == 8.0).all() and np.delete(w, FEET_JOINTS, axis=0).ravel().tolist() == [2.0] * 60
+    feet = [7, 8, 10, 11]  # l_ankle, r_ankle, l_foot, r_foot
+    assert sorted(FEET_JOINTS) == feet
+    _, step1, errs1 = _still_person_on_two_views(cfg.model_copy(update={"w_temporal_feet": 1.0}))
+    _, step4, errs4 = _still_person_on_two_views(cfg)
+    m1, m4 = np.median(step1, axis=0), np.median(step4, axis=0)
+    ratio = m4[feet] / m1[feet]  # (0.65-0.77 here; the noise they no longer follow moves the knees and hips a little)
+    assert ratio.mean() < 0.8 and ratio.max() < 0.9, (m1[feet], m4[feet])
+    assert np.mean(errs4[5:]) < 0.02 and np.mean(errs4[5:]) < np.mean(errs1[5:]) + 0.002, (errs1, errs4)
