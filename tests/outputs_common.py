@@ -93,6 +93,21 @@ def channels(kind="maestro", n=4):
     return out
 
 
+def disk_full_switch(monkeypatch, module) -> dict:
+    """``module.os.write`` (a file sink's: amass, bvh) refused with ENOSPC while the returned
+    switch's ``"full"`` is True, the real write otherwise: a disk that fills and gets room again."""
+    real = module.os.write
+    switch = {"full": False}
+
+    def write(fd, data):
+        if switch["full"]:
+            raise OSError(28, "No space left on device")
+        return real(fd, data)
+
+    monkeypatch.setattr(module.os, "write", write)
+    return switch
+
+
 def sigkill_when_ready(code: str) -> None:
     """Run ``code`` in a child Python (this checkout on its path, the tests folder its cwd) and
     SIGKILL it once it prints "ready": a crash at a moment the child chose (its own errors go

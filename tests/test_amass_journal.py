@@ -19,7 +19,7 @@ from mocapd.drivers.outputs.amass import AmassWriter, journal_of, read_journal, 
 
 sys.path.insert(0, str(Path(__file__).parent))
 from camera_fakes import wait_until  # noqa: E402
-from outputs_common import make_pose, random_pose_aa, sigkill_when_ready  # noqa: E402
+from outputs_common import disk_full_switch, make_pose, random_pose_aa, sigkill_when_ready  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -452,15 +452,7 @@ def test_a_disk_that_refuses_the_take_for_long_keeps_its_newest_frames_up_to_the
     The room may come back at the sink's idle flush or with the next pose, which finds memory
     full: the cap comes after the disk's turn, so no held frame is dropped for it (capping
     first lost one more)."""
-    real = os.write
-    state = {"full": False}
-
-    def write(fd, data):
-        if state["full"]:
-            raise OSError(28, "No space left on device")
-        return real(fd, data)
-
-    monkeypatch.setattr(amass.os, "write", write)
+    state = disk_full_switch(monkeypatch, amass)
     monkeypatch.setattr(amass, "FLUSH_S", 0.0)  # every pose tried on the disk at once
     monkeypatch.setattr(amass, "MAX_BUFFERED", 5)
     poses = _poses(45)

@@ -2,7 +2,6 @@
 poses go on in the next take name; none lost or duplicated, and a crash at the boundary
 loses nothing already flushed."""
 
-import os
 import sys
 import textwrap
 import threading
@@ -19,7 +18,7 @@ from mocapd.drivers.outputs import amass
 from mocapd.drivers.outputs.amass import journal_of
 
 sys.path.insert(0, str(Path(__file__).parent))
-from outputs_common import make_pose, random_pose_aa, sigkill_when_ready  # noqa: E402
+from outputs_common import disk_full_switch, make_pose, random_pose_aa, sigkill_when_ready  # noqa: E402
 from test_amass_journal import _poses  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -243,27 +242,19 @@ def test_a_crash_right_after_a_rotation_loses_nothing_flushed(sink, tmp_path):
 def test_no_rotation_while_the_disk_refuses_the_journal(sink, tmp_path, monkeypatch):
     """The take reaches max_take_s while its frames wait in memory (a full disk): it goes
     on until they are on disk, then the next pose opens the next take; nothing lost."""
-    real = os.write
-    state = {"fail": False}
-
-    def write(fd, data):
-        if state["fail"]:
-            raise OSError(28, "No space left on device")
-        return real(fd, data)
-
-    monkeypatch.setattr(amass.os, "write", write)
+    state = disk_full_switch(monkeypatch, amass)
     monkeypatch.setattr(amass, "FLUSH_S", 0.0)
     s = sink(tmp_path, max_take_s=1, fps=100)
     parts = [_poses(40, t0=k * 500_000_000) for k in range(4)]  # 0, 0.5, 1.0, 1.5 s
     # (each step waits for what it needs, a loaded machine holding the sink's thread up)
     feed(s, parts[0])
     assert _wait(lambda: s.stats()["processed"] == 40 and not s.writer._buf)  # on disk
-    state["fail"] = True
+    state["full"] = True
     feed(s, parts[1])
     feed(s, parts[2])  # due for a rotation: the take's frames are in memory, not yet on disk
     assert _wait(lambda: s.stats()["queue"] == 0 and s.stats()["errors"] > 0 and len(s.writer._buf) >= 80), _where(s)
     assert s.stats()["rotations"] == 0 and s.writer._buf
-    state["fail"] = False
+    state["full"] = False
     assert _wait(lambda: not s.writer._buf), _where(s)  # the idle flush writes them
     assert s.stats()["rotations"] == 0
     feed(s, parts[3])

@@ -17,7 +17,7 @@ from mocapd.daemon.sinks import build_sinks
 from mocapd.fitting.types import SMPL_JOINTS, SMPL_PARENTS
 
 sys.path.insert(0, str(Path(__file__).parent))
-from outputs_common import REST_J, fk, make_pose, random_pose_aa, wait_for  # noqa: E402
+from outputs_common import REST_J, disk_full_switch, fk, make_pose, random_pose_aa, wait_for  # noqa: E402
 
 UNITY = {"Hips": 0, "LeftUpperLeg": 1, "RightUpperLeg": 2, "Spine": 3, "LeftLowerLeg": 4, "RightLowerLeg": 5,
          "Chest": 6, "LeftFoot": 7, "RightFoot": 8, "UpperChest": 9, "LeftToes": 10, "RightToes": 11, "Neck": 12,
@@ -1314,15 +1314,7 @@ def test_a_bvh_take_the_disk_refuses_for_long_keeps_its_newest_frames_up_to_the_
 
     monkeypatch.setattr(bvh, "MAX_BUFFERED", 5)
     monkeypatch.setattr(bvh, "RETRY_S", 0.0)  # every pose tried on the disk at once
-    real = bvh.os.write
-    full = {"on": False}
-
-    def write(fd, data):
-        if full["on"]:
-            raise OSError(28, "No space left on device")
-        return real(fd, data)
-
-    monkeypatch.setattr(bvh.os, "write", write)
+    disk = disk_full_switch(monkeypatch, bvh)
     rng = np.random.default_rng(4)
     poses = [make_pose(random_pose_aa(rng), trans=(0.0, 0.9, 0.01 * k), t_ns=round(k * 1e9 / 60)) for k in range(25)]
     if refused == "create":
@@ -1336,7 +1328,7 @@ def test_a_bvh_take_the_disk_refuses_for_long_keeps_its_newest_frames_up_to_the_
             w.write(p)
         before = poses[:9]  # (the latest pose's frame waits for a later one: the grid)
         refused_poses, after = poses[10:22], poses[22:25]
-        full["on"] = True
+        disk["full"] = True
     for p in refused_poses:  # 12 poses the disk refuses: 7 beyond the cap
         with contextlib.suppress(RecordingError):
             w.write(p)
@@ -1348,7 +1340,7 @@ def test_a_bvh_take_the_disk_refuses_for_long_keeps_its_newest_frames_up_to_the_
     else:  # the newest frames in memory (a frame line starts with the root's position: the pelvis)
         np.testing.assert_allclose([np.array(line.split(), float)[:3] for line in w._buf],
                                    [p.joints_m[0] for p in poses[16:21]], atol=2e-5)
-        full["on"] = False  # room again
+        disk["full"] = False  # room again
         kept = before + poses[16:25]
     if back_by == "periodic flush":
         w.flush(last=False)  # (what waits goes on disk)
