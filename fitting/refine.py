@@ -252,8 +252,8 @@ class Refiner:
         self.prior = prior or PosePrior()
         self.w_2d, self.w_3d, self.w_pose = float(w_2d), float(w_3d), float(w_pose)
         self.w_shape = float(w_shape)
-        # the temporal weight of each pose parameter (a number: the same for all; streaming
-        # weighs the ankles and feet more, StreamingFitter.temporal_weights)
+        # the temporal weight of each pose parameter (a number: the same for all; the
+        # streaming fitter weighs the ankles and feet more: streaming.temporal_weights)
         self.w_temporal = np.broadcast_to(np.asarray(w_temporal, dtype=np.float64), (_NT,)).copy()
         if not (np.isfinite(self.w_temporal).all() and (self.w_temporal >= 0).all()):
             raise ValueError(f"w_temporal must be finite and >= 0, got {w_temporal!r}")

@@ -50,7 +50,8 @@ from mocapd.fitting.rotations import NEAREST_MAX_ANGLE
 from mocapd.fitting.types import N_JOINTS, N_KP, SMPL_JOINTS, BodyPose, Keypoints3D
 
 __all__ = ["StreamingFitter", "MIN_KEYPOINTS", "OUTLIER_M", "REINIT_RMS_M", "MAX_COORD_M", "UNSEEN_LEVER_M",
-           "usable_keypoints", "unseen_joints", "views_for", "compiles_running", "wait_for_compiles"]
+           "usable_keypoints", "unseen_joints", "FEET_JOINTS", "temporal_weights", "views_for", "compiles_running",
+           "wait_for_compiles"]
 
 log = logging.getLogger(__name__)
 
