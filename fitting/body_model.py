@@ -492,9 +492,9 @@ class BodyModel:
         if out is not None:
             return out
         T, b, R, J, G, P = self._prepare(poses, betas)
-        t, s = self._trans_scale(T, trans, scale)
-        K = self.keypoints_from_fk(G, P, J, b, R if self.posedirs is not None else None, trans=trans, scale=scale)
-        return self._place(P, t, s), K, np.isfinite(R).all(axis=(1, 2, 3))
+        t, s = self._trans_scale(T, trans, scale)  # (checked once, for both)
+        K = self.keypoints_from_fk(G, P, J, b, R if self.posedirs is not None else None)  # model space
+        return self._place(P, t, s), self._place(K, t, s), np.isfinite(R).all(axis=(1, 2, 3))
 
     def keypoints_from_fk(self, G, P, J, betas, rotmats=None, trans=None, scale=None):
         """Keypoints (T, 26, 3) from forward-kinematics results.
