@@ -199,7 +199,7 @@ class FittingConfig(Section):
     w_pose: float = Field(5.0, ge=0, description="weight of the pose prior Lpose")
     w_shape: float = Field(4.78, ge=0, description="weight of the shape prior Lshape")
     w_temporal: float = Field(1.0, ge=0, description="weight of the pull towards the previous frame's pose (per rad^2)")
-    w_temporal_feet: float = Field(4.0, ge=0, description="the ankles' and feet's pull towards the previous frame's pose, in units of w_temporal: their toe and heel keypoints are the nearest to the joint they turn, so their noise turns them most (docs/fitting.md)")
+    w_temporal_feet: float = Field(4.0, ge=0, description="the ankles' and feet's pull towards the previous frame's pose, in units of w_temporal: with one weight for every joint they turned the most of the refined joints on real footage (docs/fitting.md)")
     fit_shape: bool = Field(True, description="optimise betas (else keep them fixed)")
     min_conf: float = Field(0.2, ge=0, le=1, description="keypoints at or below this confidence are treated as missing")
     compile: Literal["background", "wait"] = Field("background", description='live runs: "background" compiles the fitting kernels in a thread and fits on the numpy path (a few ms a frame) until they are ready; "wait" compiles before the first frame. Replay, mocapd fit and the bench always wait (deterministic output); `mocapd warm` fills the cache ahead')

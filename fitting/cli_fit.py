@@ -265,13 +265,14 @@ def fit_sequence(data: dict, body, cfg, smooth: bool = True, timing: dict | None
 
     ``smooth``: the poses are the whole sequence's fit, not the causal one the daemon makes.
     The streaming fitter minimises, frame by frame, the data terms plus
-    ``w_temporal |theta_t - theta_{t-1}|^2`` with the past fixed, so on a moving person it
+    ``w_temporal |theta_t - theta_{t-1}|^2`` (each joint's own weight:
+    ``streaming.temporal_weights``) with the past fixed, so on a moving person it
     lags behind the keypoints. Offline the same energy is minimised over the sequence, each
     frame with both of its neighbours: a forward and a backward streaming pass (lagging in
     opposite directions) are averaged, then one Gauss-Seidel sweep refits every frame with
-    the pull ``2 w_temporal |theta_t - m_t|^2`` towards its neighbours' midpoint ``m_t``
-    (the two pulls of the energy in one; at the ends the one neighbour's pull plus a
-    proximal pull to the frame's current estimate). A frame with too few keypoints has no
+    the pull ``2 w_temporal |theta_t - m_t|^2`` (every joint's weight doubled) towards its
+    neighbours' midpoint ``m_t`` (the two pulls of the energy in one; at the ends the one
+    neighbour's pull plus a proximal pull to the frame's current estimate). A frame with too few keypoints has no
     data term: it is interpolated between the seen frames around it, both for the sweep's
     start and after it (:func:`_bridge`): gaps are bridged, not held; before the first and
     after the last seen frame it gets the nearest seen pose. Without the sweep (KAMA only, ``w_temporal =

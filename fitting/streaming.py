@@ -9,7 +9,9 @@ frame; the fitter keeps its own state (previous solution, running shape):
    ``tracking="lost"`` (the rest pose if there is none yet);
 3. first frame, after a loss or after :meth:`reset`: KAMA gives the start;
    otherwise the previous frame's solution does (warm start) and the temporal
-   term ``w_temporal |theta - theta_prev|^2`` keeps the pose from jumping;
+   term ``sum_i w_i (theta_i - theta_prev_i)^2`` keeps the pose from jumping
+   (``w_i`` = ``w_temporal``, times ``w_temporal_feet`` on the ankles and feet:
+   :func:`temporal_weights`);
 4. ``cfg.iters`` refinement iterations (``cfg.solver``: "lm" or "adam"), with
    L2D on every camera of ``kp.cameras`` found in ``cameras`` (its CameraModel
    gives K, distortion and extrinsics; ``kp.frame`` is "world" or
@@ -219,12 +221,14 @@ def temporal_weights(cfg) -> np.ndarray:
     """The temporal term's weight of each pose parameter (72,): ``cfg.w_temporal``, and
     ``cfg.w_temporal * cfg.w_temporal_feet`` for the ankles and feet (:data:`FEET_JOINTS`).
 
-    Their toe and heel keypoints are the nearest to the joints they turn (the open body's toes
-    move 9 cm a radian of the foot, a shank 40 cm), so the keypoints' noise turns them the
-    most of the refined joints: on the Pose2Sim demo's two views (cam01 + cam02) the feet
-    turned 9.2 / 7.7 degrees a frame median, the ankles 8.5 / 7.9, with a pull of 1; at 4,
-    6.0 / 6.3 and 6.8 / 6.6, the held-out views' errors within 0.3 px (docs/fitting.md,
-    "The ankles' and feet's temporal weight")."""
+    With one weight for every joint they turned the most of the refined joints on the
+    Pose2Sim demo's two views (cam01 + cam02): the feet 9.2 / 7.7 degrees a frame median, the
+    ankles 8.5 / 7.9, every other joint 6.9 or less; at 4, 6.0 / 6.3 and 6.8 / 6.6, the
+    held-out views' errors within 0.3 px (docs/fitting.md, "The ankles' and feet's temporal
+    weight"). The feet are the refined joints the keypoints determine most weakly (the toes
+    move 9 cm a radian of a foot, :func:`unseen_joints`' measure); the ankles (28 cm) are no
+    weaker by that measure than the elbows (24) or the head (24): they were chosen for what
+    the footage showed, not for their lever."""
     w = np.full(N_JOINTS * 3, float(cfg.w_temporal))
     for j in FEET_JOINTS:
         w[3 * j : 3 * j + 3] *= float(cfg.w_temporal_feet)

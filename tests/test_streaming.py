@@ -572,9 +572,9 @@ def test_wrists_and_hands_that_no_keypoint_turns_do_not_swing_with_the_noise():
 
 
 def test_the_ankles_and_feet_are_pulled_harder_towards_the_previous_pose():
-    """The ankles' and feet's toe and heel keypoints are the nearest to the joints they turn,
-    so keypoint noise turns them the most of the fitted joints (the Pose2Sim demo's two views:
-    8-9 degrees a frame median with one temporal weight for every joint). Their temporal
+    """With one temporal weight for every joint, keypoint noise turned the ankles and feet the
+    most of the fitted joints (the Pose2Sim demo's two views: 8-9 degrees a frame median, the
+    others 6.9 or less; the feet are the joints the keypoints determine most weakly). Their temporal
     weight is ``w_temporal_feet`` (4) times the others': a still person's ankles and feet turn
     less from frame to frame than with 1 (their median turn by a quarter or more), the other
     joints' weights and the fit to the keypoints as before."""
