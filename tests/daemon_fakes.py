@@ -397,8 +397,6 @@ def run_to_end(pipe, wait_s: float = 30.0) -> dict:
     return pipe.stats()
 
 
-
-
 def read_json(ws, stop: threading.Event, on_message) -> None:
     """Each JSON message a ``websockets`` sync client receives, handed to ``on_message``, until
     ``stop`` is set or the connection closes (a test's reader thread)."""
