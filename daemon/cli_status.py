@@ -17,7 +17,8 @@ def add_arguments(p) -> None:
 
 def _written_endpoint(path, default: tuple[str, int]) -> tuple[str, int]:
     """``[metrics] host`` and ``port`` as the file writes them, where it can be read as TOML
-    and they are a string and a port; else ``default``'s."""
+    and they are a string and a port (0: any free port, which the daemon notes beside its
+    control socket); else ``default``'s."""
     import tomllib
 
     try:
@@ -29,7 +30,7 @@ def _written_endpoint(path, default: tuple[str, int]) -> tuple[str, int]:
         return default
     host = m.get("host") if isinstance(m.get("host"), str) and m.get("host") else default[0]
     port = m.get("port")
-    ok = isinstance(port, int) and not isinstance(port, bool) and 0 < port < 65536
+    ok = isinstance(port, int) and not isinstance(port, bool) and 0 <= port < 65536
     return host, port if ok else default[1]
 
 
@@ -65,8 +66,9 @@ def main(args) -> int:
                 raise
             endpoint = _written_endpoint(args.config, endpoint)
             first = format_problem(*e.problems[0]) if e.problems else (str(e).splitlines() or [""])[0]
+            where = " (any free port: the address the daemon noted)" if endpoint[1] == 0 else ""
             print(f"mocapd status: {args.config} is not valid ({first}); reading the daemon at its [metrics] "
-                  f"{endpoint[0]}:{endpoint[1]} as written", file=sys.stderr)
+                  f"{endpoint[0]}:{endpoint[1]} as written{where}", file=sys.stderr)
     url = args.url
     if url is None and endpoint[1] == 0:  # any free port: the daemon notes where it listens
         url = _noted_url()

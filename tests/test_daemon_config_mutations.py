@@ -512,3 +512,27 @@ def test_reloading_carries_the_monotonic_clock_in_microseconds():
         lis.close()
     assert lines[0] == "RELOADING=1" and lines[1].startswith("MONOTONIC_USEC=")
     assert before <= int(lines[1].split("=", 1)[1]) <= after
+
+
+def test_status_of_an_invalid_config_with_port_0_reads_the_address_the_daemon_noted(tmp_path, capsys,
+                                                                                  monkeypatch):
+    """A config with ``[metrics] port = 0`` edited into an invalid one: its port as written is
+    0, so `mocapd status -c` reads the address the daemon noted beside its control socket, as
+    for a valid config. It had taken 0 for no port and tried the default 9478."""
+    from mocapd.daemon.control import METRICS_URL_NAME
+    from mocapd.daemon.metrics import MetricsServer, PipelineMetrics
+
+    run = tmp_path / "run"
+    run.mkdir(mode=0o700)
+    monkeypatch.setenv("MOCAPD_RUNTIME_DIR", str(run))
+    m = PipelineMetrics(lambda: {"cameras": {"cam0": {"up": True, "reconnects": 1}}})
+    srv = MetricsServer(m.registry, "127.0.0.1", 0)
+    try:
+        (run / METRICS_URL_NAME).write_text(f"http://127.0.0.1:{srv.port}/metrics\n", encoding="utf-8")
+        cfg = _write(tmp_path, '[metrics]\nport = 0\n[filter]\nmin_cutoff_hz = -1\n')
+        assert cli_main(["status", "--config", str(cfg)]) == 0
+        out = capsys.readouterr()
+        assert "camera cam0: up, reconnects 1" in out.out, out
+        assert "is not valid" in out.err and "127.0.0.1:0 as written" in out.err and "9478" not in out.err
+    finally:
+        srv.close()
