@@ -226,7 +226,7 @@ def _times(d: dict, T: int, path: Path, fps: float | None) -> tuple[np.ndarray, 
         rate = float(r.ravel()[0])
         return np.round(np.arange(T) * (1e9 / rate)).astype(np.int64), f"{rate:g} fps from {key}", rate
     raise MocapError(f"{path}: no frame times: neither `timestamps_ns` nor `mocap_framerate` (a `mocapd fit` "
-                     "OUT has none): give --fps")
+                     "OUT of keypoints without timestamps_ns has none): give --fps")
 
 
 def smpl_body_file(body: str) -> bool:

@@ -105,7 +105,8 @@ def add_arguments(p) -> None:
                         "file): --poses without TOPIC plays its poses at its frame times")
     p.add_argument("--fps", type=float, default=None, metavar="HZ",
                    help="--poses FILE.npz: its frame rate (needed when it has neither timestamps_ns nor "
-                        "mocap_framerate, as `mocapd fit`'s OUT; given, it replaces the file's)")
+                        "mocap_framerate, as `mocapd fit`'s OUT of keypoints without timestamps_ns; given, it "
+                        "replaces the file's)")
     p.add_argument("--up", default=None, metavar="AXIS",
                    help="--poses FILE.npz: the file's up axis (y, z, -y, -z, x, -x, as a calibration's world_up), "
                         "turned onto mocapd's y up; auto, the default: z for "
