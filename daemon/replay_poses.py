@@ -154,6 +154,8 @@ def run_pose_replay(cfg: Config, path: str | Path, topic: str | None, *, realtim
         s.lossless = not paced  # the file sinks keep every pose (as replay --fast)
         if hasattr(s, "body_gender"):
             s.body_gender, s.body_name = gender, body_name
+        if hasattr(s, "file_time"):  # (the WebSocket hello names the poses' clock: the file's, as recorded)
+            s.file_time = True
     usr1 = _EstopOnSigusr1(SimpleNamespace(estop_latch=None))  # (no pipeline: the latch comes from ctl.made)
     ctl = _ReplayControl(usr1)
     hardware = [o.sink_name for o in outputs if o.kind in HARDWARE_KINDS]

@@ -183,6 +183,19 @@ def test_a_live_output_gets_the_poses_at_the_recorded_timing(tmp_path, take, sim
     assert clock.waits == 0 and all(a == 0.0 for a, _ in sink.got)  # not one wait: as fast as it goes
 
 
+def test_the_outputs_are_told_the_poses_carry_the_files_own_time(tmp_path, take, sim_clock):
+    """The poses played carry the recording's own times, as in a replay that fits: a WebSocket
+    output's hello says so (``file_time``). It said "monotonic clock at capture", which the
+    pipeline corrects for a replay of frames but `--poses` never did."""
+    from mocapd.daemon.replay_poses import run_pose_replay
+
+    cfg = load_config(_config(tmp_path, '[[outputs]]\nkind = "websocket"\ntcp_port = 0\n'))
+    sink = _ListSink("websocket", sim_clock())
+    sink.file_time = False
+    run_pose_replay(cfg, take, "/pose_refined", components=_components([sink]), stop=sim_clock())
+    assert sink.file_time is True and len(sink.got) == N
+
+
 def test_a_stop_ends_the_playback_with_what_was_played(tmp_path, take, sim_clock):
     """The stop comes 2.5 frames in (on the simulated clock: a timer thread late by 75 ms on a
     loaded machine let more frames be played): the frames at 0, 1 and 2 periods are
