@@ -109,6 +109,23 @@ def test_torn_last_record_is_dropped(tmp_path):
     assert z["poses"].shape == (11, 72) and float(z["mocap_framerate"]) == 100.0
 
 
+def test_recover_says_frames_poses_and_gap_slots_as_a_closing_take_does(tmp_path, caplog):
+    """A journal of 5 poses, then 4 more 1 s later: its npz has the 100 Hz grid's frames, of
+    them 9 poses and the gap's slots filled; the log counts each, not the poses as frames."""
+    w = AmassWriter(tmp_path / "g.npz", fps=100)
+    for p in _poses(5) + _poses(4, t0=10**9):
+        w.write(p)
+    w.flush()
+    w._release()  # the process dies: its descriptor (and lock) go
+    with caplog.at_level("WARNING", logger="mocapd"):
+        out, _ = recover(journal_of(tmp_path / "g.npz"))
+    z = np.load(out)
+    n, filled = len(z["poses"]), int(z["filled"].sum())
+    assert n - filled == 9 and filled > 0
+    (msg,) = [r.getMessage() for r in caplog.records if "recovered" in r.getMessage()]
+    assert f": {n} frames at 100 fps (9 poses; {filled} gap slot(s) interpolated)" in msg, msg
+
+
 def test_a_live_take_is_not_touched(tmp_path):
     """A second sink on the same path (a SIGHUP reload builds the new pipeline while the
     old one still writes) leaves the live journal alone and takes the next name."""

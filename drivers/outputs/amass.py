@@ -230,11 +230,13 @@ def recover(journal: Path) -> tuple[Path | None, str]:
             journal.unlink(missing_ok=True)
             return final, ""
         dest = take_path(final, reserve=JOURNAL_SUFFIX, self_reserved=journal)
-        _write_npz(dest, rec, head.get("fps"), str(head.get("gender", "neutral")), int(head["n_betas"]),
-                   head.get("body"))
+        n, filled, rate = _write_npz(dest, rec, head.get("fps"), str(head.get("gender", "neutral")),
+                                     int(head["n_betas"]), head.get("body"))  # fmt: skip
         journal.unlink(missing_ok=True)
-    log.warning("recovered %d frames of an interrupted AMASS take from %s into %s", len(rec),
-                journal.name, dest.name)  # fmt: skip
+    # (as a closing take says it: frames on the grid, of them the poses the journal held)
+    log.warning("recovered an interrupted AMASS take from %s into %s: %d frames at %.3g fps (%d poses%s)",
+                journal.name, dest.name, n, rate, len(rec),
+                f"; {filled} gap slot(s) interpolated" if filled else "")  # fmt: skip
     return dest, ""
 
 
