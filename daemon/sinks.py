@@ -825,7 +825,7 @@ class SinkFanout:
         whether it cleared. (Each sink also reads its input before it leaves its e-stop.)"""
         active = [p for s in self.sinks if (p := s.active_estop_input())]
         if active:
-            self.latch.trip(f"estop input {', '.join(active)} still active: clear refused")
+            self.latch.trip(f"estop input {', '.join(active)} still active")  # (the verb says "clear refused")
             log.warning("e-stop clear refused: estop input %s still active", ", ".join(active))
             return False
         self.latch.clear()

@@ -201,6 +201,8 @@ def test_a_clear_does_not_take_while_an_estop_input_is_active(tmp_path, capsys):
         assert cli_main(["estop", "--socket", str(tmp_path / "c.sock"), "--clear"]) == 1
         err = capsys.readouterr().err
         assert "clear refused" in err and str(tmp_path / "ESTOP") in err and fan.estopped
+        (said,) = [ln for ln in err.splitlines() if ln.startswith("mocapd estop:")]
+        assert said.count("clear refused") == 1, said  # (the latch's reason said it a second time)
         for _ in range(10):  # no sink leaves its e-stop: not even the one without an input
             for k in fan.sinks:
                 k.submit(make_pose(np.zeros((24, 3))))
