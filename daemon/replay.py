@@ -787,6 +787,10 @@ def _pose_frames(results) -> str | None:
     return ", ".join(f"{name(f)} {c}" for f, c in counts.items())
 
 
+#: a realtime replay's playback speed from fewer frame sets than this is said to be rough
+PLAYBACK_SETS = 10
+
+
 def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
     n = run.frames
     ex = run.extra
@@ -809,6 +813,8 @@ def summary_rows(run: ReplayRun) -> list[tuple[str, str]]:
         note = f"{speed:.2f}x the recorded speed ({rec:.2f} s of recording in {span:.2f} s)"
         if speed < 0.9:
             note += ": behind the recorded timing (the files could not be read and processed at their rate)"
+        if n < PLAYBACK_SETS:  # (the first set's start-up lag is most of such a span)
+            note += f"; from {n} frame sets only: a rough figure"
         rows.append(("playback", note))
     for stage in ("perception", "fusion", "fitting", "filter", "e2e"):
         s = run.summary.get(stage)

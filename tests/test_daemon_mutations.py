@@ -865,6 +865,21 @@ def test_a_realtime_replay_below_0_9_of_the_recorded_speed_says_it_fell_behind()
 
     assert "behind the recorded timing" in rows(1.6, 2.0)  # 0.80x
     assert "behind" not in rows(1.9, 2.0)  # 0.95x
+    assert "rough" not in rows(1.9, 2.0)
+
+
+def test_a_realtime_replay_with_few_frame_sets_calls_its_playback_speed_rough():
+    """Two sets of a 20-frame take said "5.08x the recorded speed": the first set's start-up
+    lag was most of the span between them. Under 10 sets the figure is said to be rough."""
+    from mocapd.daemon.replay import ReplayRun, summary_rows
+
+    def row(n):
+        run = ReplayRun([_row(i + 1, 0) for i in range(n)], ["cam0"], 3.0, {}, {},
+                        extra={"lossless": False, "result_span_s": 0.05, "recorded_span_s": 0.27, "startup_s": 0.5})
+        return dict(summary_rows(run))["playback"]
+
+    assert row(2).endswith("; from 2 frame sets only: a rough figure")
+    assert "rough" not in row(10)
 
 
 def test_replay_refuses_fewer_than_one_frame_before_it_starts():
