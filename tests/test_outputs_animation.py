@@ -466,7 +466,7 @@ def test_websocket_hello_says_which_clock_the_pose_times_are_on():
         s.file_time = True
         with connect(f"ws://127.0.0.1:{s.port}/") as ws:
             unit = json.loads(ws.recv(timeout=10))["units"]["timestamp_ns"]
-        assert unit == "ns, the files' own time from the take's start (a replay)", unit
+        assert unit == "ns, the files' own time (a replay; not this host's clock)", unit
     finally:
         s.stop(1.0)
     sys.path.insert(0, str(Path(__file__).parent))

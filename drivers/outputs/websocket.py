@@ -81,7 +81,7 @@ def _arr(a) -> list:
 def hello_message(file_time: bool = False) -> str:
     """The hello; ``file_time``: the poses carry the files' own time (a replay), not this
     host's monotonic clock at capture."""
-    clock = "ns, the files' own time from the take's start (a replay)" if file_time else "ns, monotonic clock at capture"
+    clock = "ns, the files' own time (a replay; not this host's clock)" if file_time else "ns, monotonic clock at capture"
     return json.dumps({"type": "hello", "schema": SCHEMA, "joints": list(SMPL_JOINTS),
                        "parents": SMPL_PARENTS.tolist(), "keypoints": list(HALPE_26),
                        "units": {"pose_aa": "rad (local axis-angle)", "joints": "m", "keypoints": "m",
