@@ -296,6 +296,8 @@ def import_qca(path: str | Path, binning_factor: int = 1) -> dict[str, CameraMod
         problems = cam.intrinsics_problems()
         if problems:
             raise ConfigError(f"{p}: camera {name!r}: " + "; ".join(problems))
+        if name in cams:  # (the later one replaced the earlier: a camera silently lost)
+            raise ConfigError(f"{p}: <camera> {i + 1}: camera name {name!r} appears twice")
         cams[name] = cam
     if inactive:
         if not cams:

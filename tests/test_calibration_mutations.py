@@ -299,6 +299,16 @@ def test_qca_bad_transform_and_empty_file_are_config_errors(tmp_path, qca_text):
 
 
 @pytest.mark.realdata
+def test_qca_camera_serial_given_twice_is_refused(tmp_path, qca_text):
+    """Two cameras with one serial: the second replaced the first, and a rig of four
+    loaded as three without a word (the TOML loader refuses a name given twice)."""
+    p = tmp_path / "dup.qca.txt"
+    p.write_text(qca_text.replace('serial="cam02"', 'serial="cam01"', 1))
+    with pytest.raises(ConfigError, match=r"dup\.qca\.txt: <camera> 2: camera name 'cam01' appears twice"):
+        import_qca(p)
+
+
+@pytest.mark.realdata
 def test_qca_suffix_alone_is_read_as_qualisys(tmp_path, qca_text):
     p = tmp_path / "Calib.qca"
     p.write_text(qca_text)
