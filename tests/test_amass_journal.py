@@ -1,5 +1,6 @@
 """The AMASS sink's journal: a crash loses at most the last flush, never the take."""
 
+import json
 import os
 import subprocess
 import sys
@@ -92,6 +93,21 @@ def test_recover_verb(tmp_path, capsys):
     bad.write_text("hello\n")
     assert cli_main(["recover", str(bad)]) == 2
     assert "x.npz.partial" in capsys.readouterr().err and bad.exists()
+
+
+@pytest.mark.parametrize("key", ["n_betas", "fps"])
+def test_a_header_value_true_is_not_a_number(tmp_path, capsys, key):
+    """JSON's true is a Python int: a header with "n_betas": true went on to build the
+    records' dtype and `mocapd recover` ended in a traceback; "fps": true made a 1 fps take."""
+    w, copy = _take_and_its_journal(tmp_path)
+    line, body = copy.split(b"\n", 1)
+    head = json.loads(line)
+    head[key] = True
+    w.journal.write_bytes(json.dumps(head).encode() + b"\n" + body)
+    assert cli_main(["recover", str(w.journal)]) == 2
+    err = capsys.readouterr().err
+    assert f"d.npz.partial: not an mocapd AMASS journal ({key} True)" in err and "Traceback" not in err
+    assert w.journal.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["d.npz", "d.npz.partial"]
 
 
 def test_torn_last_record_is_dropped(tmp_path):

@@ -161,10 +161,12 @@ def read_journal(journal: Path) -> tuple[dict | None, np.ndarray | None]:
         if head.get("magic") != _MAGIC or head.get("version") != _VERSION:
             raise ValueError("not a version 1 journal")
         nb = head["n_betas"]
-        if not isinstance(nb, int) or not 1 <= nb <= 300:
+        # (JSON's true is a Python int: n_betas true went on to a dtype of shape True, a traceback)
+        if isinstance(nb, bool) or not isinstance(nb, int) or not 1 <= nb <= 300:
             raise ValueError(f"n_betas {nb!r}")
         fps = head.get("fps")
-        if fps is not None and not (isinstance(fps, int | float) and math.isfinite(fps) and fps > 0):
+        if fps is not None and (isinstance(fps, bool) or not (isinstance(fps, int | float) and math.isfinite(fps)
+                                                              and fps > 0)):
             raise ValueError(f"fps {fps!r}")
         if not isinstance(head.get("gender", "neutral"), str):
             raise ValueError(f"gender {head.get('gender')!r}")
