@@ -22,6 +22,7 @@ from mocapd.daemon.errors import ConfigError, MocapError, ModelError
 from mocapd.drivers.outputs import maestro as _maestro  # the wire's limits (leaf modules)
 from mocapd.drivers.outputs import odrive as _odrive
 from mocapd.drivers.outputs import ssc32 as _ssc32
+from mocapd.drivers.outputs import timegrid as _timegrid
 
 
 class Section(BaseModel):
@@ -442,7 +443,8 @@ class OutputConfig(Section):
                                "connect without the token; clients that send no Origin (scripts, avatar apps) "
                                "always may, a page of any other site only with the token")
     path: str | None = Field(None, description="file sinks: output path")
-    fps: float | None = Field(None, gt=0, description="file sinks: frame rate written (default: from timestamps)")
+    fps: float | None = Field(None, gt=0, le=_timegrid.MAX_FPS,
+                              description="file sinks: frame rate written (default: from timestamps)")
     gender: Literal["neutral", "male", "female"] | None = Field(
         None, description="amass: gender field (default: the fitting body model's, \"neutral\" where it does not say)")
     max_take_s: float = Field(

@@ -110,6 +110,22 @@ def test_a_header_value_true_is_not_a_number(tmp_path, capsys, key):
     assert w.journal.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["d.npz", "d.npz.partial"]
 
 
+def test_a_header_fps_above_the_grids_cap_is_refused(tmp_path, capsys):
+    """"fps": 1e300 in a journal's header: the grid's slots 1e-300 s apart, and `mocapd
+    recover` filled 8 poses' 70 ms with interpolated frames and never finished."""
+    w, copy = _take_and_its_journal(tmp_path)
+    line, body = copy.split(b"\n", 1)
+    head = json.loads(line)
+    head["fps"] = 1e300
+    w.journal.write_bytes(json.dumps(head).encode() + b"\n" + body)
+    assert cli_main(["recover", str(w.journal)]) == 2
+    assert "d.npz.partial: not an mocapd AMASS journal (fps 1e+300)" in capsys.readouterr().err
+    head["fps"] = amass.MAX_FPS
+    w.journal.write_bytes(json.dumps(head).encode() + b"\n" + body)
+    (tmp_path / "d.npz").unlink()
+    assert recover(w.journal) == (tmp_path / "d.npz", "")
+
+
 def test_torn_last_record_is_dropped(tmp_path):
     w = AmassWriter(tmp_path / "t.npz", fps=100)  # the poses' own rate
     for p in _poses(12):

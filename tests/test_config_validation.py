@@ -432,6 +432,16 @@ def test_file_output_folder_must_be_writable(tmp_path):
     assert cfg.outputs[0].path == "takes/new/t.npz" and not (tmp_path / "takes").exists()
 
 
+def test_a_file_outputs_fps_is_at_most_1000(tmp_path):
+    """fps = 1e9 on an amass or bvh output was taken: each grid slot is a frame written, so
+    40 ms of poses would have been 40 million interpolated frames (the sink never finished)."""
+    for kind in ("amass", "bvh"):
+        text = CAMERA + f'[[outputs]]\nkind = "{kind}"\npath = "t.{kind}"\nfps = 1e9\n'
+        ((line, k, msg),) = problems(write(tmp_path, text))
+        assert (line, k) == (7, "outputs[0].fps") and "less than or equal to 1000" in msg
+        load_config(write(tmp_path, text.replace("1e9", "1000")))
+
+
 @pytest.mark.parametrize("kind,path,why", [
     ("video", "take/cam0.mp4", "video file not found"),  # mocapd run used to retry forever
     ("mcap", "session.mcap", "recording not found"),

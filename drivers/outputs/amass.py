@@ -64,7 +64,7 @@ from mocapd.daemon.errors import MocapError, RecordingError
 from mocapd.daemon.sinks import EventSink
 from mocapd.drivers.outputs.skeleton import to_yup
 from mocapd.drivers.outputs.takes import drop_oldest, take_path
-from mocapd.drivers.outputs.timegrid import grid_spacing, interpolate_rotvecs, resample
+from mocapd.drivers.outputs.timegrid import MAX_FPS, grid_spacing, interpolate_rotvecs, resample
 from mocapd.fitting.rotations import rotvec_nearest
 
 log = logging.getLogger(__name__)
@@ -166,7 +166,7 @@ def read_journal(journal: Path) -> tuple[dict | None, np.ndarray | None]:
             raise ValueError(f"n_betas {nb!r}")
         fps = head.get("fps")
         if fps is not None and (isinstance(fps, bool) or not (isinstance(fps, int | float) and math.isfinite(fps)
-                                                              and fps > 0)):
+                                                              and 0 < fps <= MAX_FPS)):
             raise ValueError(f"fps {fps!r}")
         if not isinstance(head.get("gender", "neutral"), str):
             raise ValueError(f"gender {head.get('gender')!r}")

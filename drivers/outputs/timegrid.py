@@ -23,6 +23,10 @@ MAX_FILL_S = 10.0  # a longer gap between poses restarts the grid instead of bei
 #: follows a camera's clock again after half a second behind): the grid restarts at it, as
 #: after a long silence (each such pose was left out, until the new clock caught up)
 MAX_BACK_S = 0.5
+#: a file sink's grid rate (``[[outputs]] fps``, an AMASS journal's) at most this: each slot is a
+#: frame written, so a grid far above the poses' rate fills the file with interpolated frames (at
+#: 1e6 fps, 29 MB and 1.3 s for 40 ms of poses; a typo of 1e9 would never finish)
+MAX_FPS = 1000.0
 ESTIMATE_FRAMES = 30  # without a configured fps, the spacing comes from this many first poses
 
 
