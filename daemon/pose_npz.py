@@ -119,6 +119,7 @@ class PoseFile:
     rate_hz: float | None
     frame: str = "world"
     upright: str = ""  # not upright as turned: what the log said (the --up that stands it), else ""
+    left_why: str = ""  # the rows left out, by cause ("scale <= 0: 8"), "" when none was
 
     def describe(self, path: Path) -> str:
         what = [f"{self.layout}" + ("" if self.layout == "SMPL" else " (hands zero)")]
@@ -339,8 +340,10 @@ def npz_poses(path: str | Path, body, *, body_path: str = "open", fps: float | N
             frame, up = str(f.astype(str).ravel()[0]), "y"  # as the poses were: the outputs turn a camera's frame y up
     if up == "auto":
         up = "y" if layout == "SMPL" else "z"
-    good = (np.isfinite(poses).all(1) & np.isfinite(trans).all(1) & np.isfinite(scale) & (scale > 0)
-            & np.isfinite(betas).all(1))
+    causes = {"poses not finite": ~np.isfinite(poses).all(1), "trans not finite": ~np.isfinite(trans).all(1),
+              "scale not finite": ~np.isfinite(scale), "scale <= 0": np.isfinite(scale) & (scale <= 0),
+              "betas not finite": ~np.isfinite(betas).all(1)}
+    good = ~np.logical_or.reduce(list(causes.values()))
     idx = np.flatnonzero(good)
     P, Tr, S, Bt = poses[idx], trans[idx], scale[idx], betas[idx]
     out = []
@@ -365,7 +368,10 @@ def npz_poses(path: str | Path, body, *, body_path: str = "open", fps: float | N
             out.append(BodyPose(int(t_ns[i]), P[n].reshape(24, 3), Bt[n], Tr[n], float(S[n]), J[n], K[n],
                                 tracking=str(tracking[i]), frame=frame, seq=int(i) + 1))
     upright = _check_upright(out, up, path) if idx.size and frame == "world" else ""
-    return PoseFile(out, int(T - len(out)), layout, up, times, rate, frame, upright)
+    why = [f"{k}: {int(v.sum())}" for k, v in causes.items() if v.any()]
+    if (past := int(good.sum()) - len(out)) > 0:  # (finite in the file, not once turned or posed)
+        why.append(f"past float64 once posed: {past}")
+    return PoseFile(out, int(T - len(out)), layout, up, times, rate, frame, upright, "; ".join(why))
 
 
 def _check_upright(poses: list, up: str, path: Path) -> str:

@@ -100,8 +100,9 @@ def npz_file_poses(cfg: Config, path: str | Path, *, fps: float | None = None, u
     body = load_body_model(cfg.fitting.body)
     pf = npz_poses(path, body, body_path=cfg.fitting.body, fps=fps, up=up)
     if not pf.poses:
-        raise MocapError(f"{path}: none of its {pf.not_finite} row(s) of poses is finite: nothing to play")
-    return pf, {"bad": [], "not_finite": pf.not_finite}, body
+        raise MocapError(f"{path}: none of its {pf.not_finite} row(s) of poses can be played ({pf.left_why}): "
+                         "nothing to play")
+    return pf, {"bad": [], "not_finite": pf.not_finite, "why": pf.left_why}, body
 
 
 def run_pose_replay(cfg: Config, path: str | Path, topic: str | None, *, realtime: bool = False,
@@ -135,7 +136,7 @@ def run_pose_replay(cfg: Config, path: str | Path, topic: str | None, *, realtim
     for why in left["bad"][:5]:
         log.warning("%s: a pose that does not decode is left out: %s", path, why)
     if left["not_finite"] and topic is None:
-        log.warning("%s: %d row(s) of poses are not finite: left out", path, left["not_finite"])
+        log.warning("%s: %d row(s) of poses left out (%s)", path, left["not_finite"], left.get("why", "not finite"))
     elif left["not_finite"]:
         log.warning("%s: %d pose(s) on %s are not finite (failed fits): left out", path, left["not_finite"], topic)
     if "incomplete" in left:

@@ -353,6 +353,26 @@ def test_non_finite_rows_are_left_out_and_counted(tmp_path, body, caplog):
         assert [r.pose.seq for r in run.results] == [1], up
 
 
+def test_rows_left_out_are_named_by_their_cause(tmp_path, body, capsys, caplog):
+    """A file whose scale is 0 in every row was refused as "none of its 6 row(s) of poses is
+    finite", naming neither the key nor what is wrong with it (every pose was finite)."""
+    src = tmp_path / "fit_out.npz"
+    _fit_out(src, body)
+    z = dict(np.load(src))
+    z["scale"][:] = 0.0
+    np.savez(src, **z)
+    rc = cli.main(["replay", str(src), "--poses", "--fps", "30", "--no-outputs", "--out-poses", str(tmp_path / "p.npz")])
+    err = capsys.readouterr().err
+    assert rc == 2 and f"{src}: none of its 6 row(s) of poses can be played (scale <= 0: 6)" in err, err
+    assert not (tmp_path / "p.npz").exists()
+    z["scale"][:] = 1.0
+    z["scale"][1], z["poses"][3, 4] = -1.0, np.nan
+    np.savez(src, **z)
+    assert cli.main(["replay", str(src), "--poses", "--fps", "30", "--no-outputs",
+                     "--out-poses", str(tmp_path / "p.npz")]) == 0
+    assert "2 row(s) of poses left out (poses not finite: 1; scale <= 0: 1)" in caplog.text
+
+
 @pytest.mark.parametrize("arrays, says", [
     (None, "not an npz"),
     ({"trans": np.zeros((3, 3))}, "no `poses`"),
