@@ -324,6 +324,9 @@ def load_spec(path_or_name: str | Path) -> ModelSpec:
         if len(names) not in (1, 2):
             raise ModelError(f"{path} [halpe] {hn}: give one name or two (midpoint)")
         halpe_map.append(tuple(kidx[n] for n in names))
+    if not any(halpe_map):  # (no [halpe], or an empty one: every frame a person with no keypoint)
+        raise ModelError(f"{path} [halpe]: maps none of the model's keypoints to the Halpe-26 names the "
+                         "fit reads (e.g. nose = \"nose\"): every frame would have no keypoint")
     for key in ("width", "height"):
         v = _need(inp, key, w)
         if not (isinstance(v, int) and not isinstance(v, bool) and v > 0):

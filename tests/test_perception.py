@@ -195,6 +195,22 @@ def test_mismatching_input_and_output_names_are_clear_model_errors(tmp_path):
         load_spec(tmp_path / "nothing_here")
 
 
+def test_a_spec_that_maps_no_keypoint_to_halpe_is_refused(tmp_path):
+    """A spec without [halpe] (cut short, or left out) loaded: `mocapd keypoints` then ran the
+    model on every frame, found the person in none and exited 0 with an npz of nothing."""
+    k = len(K_NAMES)
+    spec = _tiny_model(tmp_path, _peaked(k, [(0, 0)] * k), np.zeros((1, k, HM, HM)))
+    txt = spec.read_text()
+    (tmp_path / "nomap.toml").write_text(txt[: txt.index("[halpe]")])
+    (tmp_path / "nomap.onnx").write_bytes((tmp_path / "tiny.onnx").read_bytes())
+    with pytest.raises(ModelError, match=r"nomap\.toml \[halpe\]: maps none of the model's keypoints"):
+        load_spec(tmp_path / "nomap.toml")
+    (tmp_path / "empty_map.toml").write_text(txt[: txt.index("[halpe]")] + "[halpe]\n")
+    with pytest.raises(ModelError, match=r"empty_map\.toml \[halpe\]: maps none"):
+        load_spec(tmp_path / "empty_map.toml")
+    load_spec(spec)  # (six of the 26 mapped: loads)
+
+
 def test_providers_fall_back_to_cpu_and_threads_apply(tmp_path):
     k = len(K_NAMES)
     spec = _tiny_model(tmp_path, _peaked(k, [(0, 0)] * k), np.zeros((1, k, HM, HM)))
