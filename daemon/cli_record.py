@@ -82,6 +82,10 @@ def record(cfg, out: Path, *, cameras: list[str] | None = None, duration_s: floa
     from mocapd.drivers.recording import McapRecorder
 
     stop = stop or threading.Event()
+    names = [c.name for c in cfg.cameras]
+    if unknown := [n for n in cameras or [] if n not in names]:  # (beside a known one: left out unsaid)
+        raise ConfigError(f"--camera {', '.join(unknown)}: not in the config's [[cameras]] "
+                          f"({', '.join(names) or 'none'})")
     cams_cfg = [c for c in cfg.cameras if not cameras or c.name in cameras]
     if not cams_cfg:
         raise ConfigError("no cameras to record (check [[cameras]] and --camera)")

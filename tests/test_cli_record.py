@@ -99,7 +99,12 @@ def test_frames_limit_and_calibration(tmp_path):
 def test_unknown_camera_is_a_clear_error(tmp_path, capsys):
     cfg = write_config(tmp_path)
     assert cli_main(["record", "-c", str(cfg), "-o", str(tmp_path / "y.mcap"), "--camera", "nope"]) == 2
-    assert "no cameras to record" in capsys.readouterr().err
+    assert "--camera nope: not in the config's [[cameras]] (left, right)" in capsys.readouterr().err
+    # beside a known one, a misspelt camera was left out without a word (and the take lacked it)
+    assert cli_main(["record", "-c", str(cfg), "-o", str(tmp_path / "y.mcap"), "--camera", "left",
+                     "--camera", "rigth", "--frames", "2"]) == 2
+    assert "--camera rigth: not in the config's [[cameras]] (left, right)" in capsys.readouterr().err
+    assert not (tmp_path / "y.mcap").exists()
 
 
 def test_a_missing_camera_file_is_named_by_its_config_line(tmp_path, capsys):
