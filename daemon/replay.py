@@ -124,7 +124,13 @@ def mcap_cameras(path: Path) -> list[str]:
     except Exception as e:
         raise MocapError(f"{path}: cannot read the recording: {e}") from e
     if not names:
-        raise MocapError(f"{path}: no /<camera>/image topic in this recording")
+        from mocapd.drivers.recording import iter_recording
+
+        scan = iter_recording(path, topics=set())
+        for _ in scan:
+            pass
+        cut = "" if scan.report.complete else f" (it is cut short: {scan.report.error}; {scan.report.lost_bytes} bytes lost)"
+        raise MocapError(f"{path}: no /<camera>/image topic in this recording{cut}")
     return names
 
 

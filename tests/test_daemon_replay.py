@@ -223,6 +223,11 @@ def test_a_crashed_recording_still_names_its_cameras_and_calibration(tmp_path):
     got = mcap_calibration(path)
     assert set(got) == {"camA", "camB"}
     np.testing.assert_allclose(got["camB"].K, calib["camB"].K)
+    # cut inside its first chunk: nothing of it is left, and the error says the file is cut
+    # short (it said only "no /<camera>/image topic", as of a take that never held a frame)
+    path.write_bytes(data[:200])
+    with pytest.raises(MocapError, match=r"cut\.mcap: no /<camera>/image topic in this recording \(it is cut short: "):
+        mcap_cameras(path)
 
 
 @pytest.mark.parametrize("masks", [False, True])
