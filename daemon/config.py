@@ -201,6 +201,7 @@ class FittingConfig(Section):
     w_shape: float = Field(4.78, ge=0, description="weight of the shape prior Lshape")
     w_temporal: float = Field(1.0, ge=0, description="weight of the pull towards the previous frame's pose (per rad^2)")
     w_temporal_feet: float = Field(4.0, ge=0, description="the ankles' and feet's pull towards the previous frame's pose, in units of w_temporal: with one weight for every joint they turned the most of the refined joints on real footage (docs/fitting.md)")
+    temporal_full_residual_mm: float = Field(5.0, ge=0, le=1000, description="the fit's keypoint residual (mm RMS, the median of the last 30 tracked frames) at and above which the temporal term has its full weight; below it the weight falls as (residual / this)^2: keypoints the body explains to a few mm (model-made ones, a marker system's) carry little noise for the term to hold back, only its lag; real footage fits to 12 mm or more (docs/fitting.md); 0: always the full weight")
     fit_shape: bool = Field(True, description="optimise betas (else keep them fixed)")
     min_conf: float = Field(0.2, ge=0, le=1, description="keypoints at or below this confidence are treated as missing")
     compile: Literal["background", "wait"] = Field("background", description='live runs: "background" compiles the fitting kernels in a thread and fits on the numpy path (a few ms a frame) until they are ready; "wait" compiles before the first frame. Replay, mocapd fit and the bench always wait (deterministic output); `mocapd warm` fills the cache ahead')

@@ -257,7 +257,6 @@ class Refiner:
         self.w_temporal = np.broadcast_to(np.asarray(w_temporal, dtype=np.float64), (_NT,)).copy()
         if not (np.isfinite(self.w_temporal).all() and (self.w_temporal >= 0).all()):
             raise ValueError(f"w_temporal must be finite and >= 0, got {w_temporal!r}")
-        self._temporal = bool(self.w_temporal.any())
         self.fit_shape = bool(fit_shape)
         self.nb = self.kin.n_betas
         nb = self.nb if self.fit_shape else 0
@@ -277,8 +276,7 @@ class Refiner:
         if self.fit_shape and self.w_shape > 0:
             dg[self._sl_beta] += self.w_shape
         self._diag = dg
-        self._diag_t = dg.copy()
-        self._diag_t[:_NT] += self.w_temporal
+        self._set_w_temporal(self.w_temporal)
         self._shape_cache: tuple[bytes, object] | None = None
         self._no_beta = np.zeros((0, 3, self.nb))
         self._ib = np.arange(_NT, _NT + nb)
@@ -332,6 +330,20 @@ class Refiner:
             self.solve_adam(st, fd, iters=1)
         self._last_fk = self._last_eval = None
         self.last_fk = self.last_info = None
+
+    def set_w_temporal(self, w) -> None:
+        """A new temporal weight (a number, or one per pose parameter (72,)) for the frames
+        solved from now on (the streaming fitter scales its weights by the fit's residual)."""
+        w = np.broadcast_to(np.asarray(w, dtype=np.float64), (_NT,))
+        if not (np.isfinite(w).all() and (w >= 0).all()):
+            raise ValueError(f"w_temporal must be finite and >= 0, got {w!r}")
+        self._set_w_temporal(w)
+
+    def _set_w_temporal(self, w: np.ndarray) -> None:
+        self.w_temporal = np.array(w, dtype=np.float64)
+        self._temporal = bool(self.w_temporal.any())
+        self._diag_t = self._diag.copy()  # H's constant diagonal with the temporal term
+        self._diag_t[:_NT] += self.w_temporal
 
     def set_numpy(self, on: bool) -> None:
         """Numpy mode on / off: :meth:`evaluate` (and so the ``*_reference`` solvers and

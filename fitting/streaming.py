@@ -37,6 +37,7 @@ static parameter); then ``mu`` is kept fixed.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import math
@@ -142,6 +143,11 @@ REACH_FACTOR = 10.0
 # accumulating over them); then the estimate is kept fixed (a person's shape does not change;
 # the fit gets cheaper).
 SHAPE_FRAMES = 30
+# The temporal term's share of its weight follows the fit's keypoint residual: the median RMS
+# of the last RESIDUAL_FRAMES tracked frames, known once RESIDUAL_MIN_FRAMES gave one
+# (StreamingFitter.temporal_share).
+RESIDUAL_FRAMES = 30
+RESIDUAL_MIN_FRAMES = 5
 # LM stops early when an accepted step lowers the cost by less than this fraction (a warm
 # start often converges in 2-3 iterations; same accuracy on bench/fitting.py's motions).
 LM_TOL = 0.01
@@ -363,6 +369,8 @@ class StreamingFitter:
                   w_temporal=temporal_weights(c), warm=None, frozen_joints=self.unseen_joints)  # fmt: skip
         self.refiner = Refiner(self.body, fit_shape=c.fit_shape, **kw)
         self._refiner_fixed = Refiner(self.body, fit_shape=False, **kw) if c.fit_shape else None
+        self._w_temporal = kw["w_temporal"]  # the full weights (each frame's share: temporal_share)
+        self._share = 1.0
         self.shape_frames = int(SHAPE_FRAMES if shape_frames is None else shape_frames)
         kin = self.kama.kin  # the rest pelvis is linear in the betas: its rows of the shape map
         self._j0_base, self._j0_lin = kin._shape_base[:3].copy(), kin._shape_lin[:3].copy()
@@ -457,6 +465,41 @@ class StreamingFitter:
         self._shape_fixed = not self.cfg.fit_shape
         self._info = None  # (state, its shape information) from the last LM solve
         self._gated_run = np.zeros(N_KP, dtype=np.int64)  # frames in a row each keypoint was gated first
+        self._fit_rms: collections.deque[float] = collections.deque(maxlen=RESIDUAL_FRAMES)  # keypoint RMS (m)
+        self._next_share = 1.0
+        self._set_share(1.0)
+
+    @property
+    def temporal_share(self) -> float:
+        """The share of its full weight the temporal term has on the next frame:
+        ``(r / fitting.temporal_full_residual_mm)^2``, at most 1, where ``r`` is the fit's
+        keypoint residual (the median RMS of the last :data:`RESIDUAL_FRAMES` tracked frames;
+        1 before :data:`RESIDUAL_MIN_FRAMES`, or with the setting 0). The residual is what the
+        body cannot explain: the keypoints' noise and the model's mismatch to the person. Where
+        it is a few mm there is little noise for the term to hold back, only the lag it costs on
+        a moving body (an adaptive filter's gain follows its measurement noise so). Real footage
+        never gets there (the Pose2Sim demo's four views triangulated: 12.5 mm in its cleanest
+        30 frames, 17.5 median), so it changes nothing on it; on bench/fitting.py's motions it
+        removes most of the lag on exact keypoints (KP 2.50 -> 1.95 mm) and some at 3 mm of noise,
+        and nothing from 10 mm on (docs/fitting.md, "The temporal term's share")."""
+        return self._next_share
+
+    def _note_residual(self, st: FitState, fk, X: np.ndarray, conf: np.ndarray, rms: float | None) -> None:
+        """The frame's fit's keypoint RMS (conf-weighted; ``rms`` when the re-init check has it
+        already) into the window, and the next frame's share."""
+        self._fit_rms.append(self._rms(st, fk, X, conf) if rms is None else rms)
+        n = len(self._fit_rms)
+        if n >= RESIDUAL_MIN_FRAMES:  # (the median of <= 30 floats: sorted, cheaper than np.median)
+            r = sorted(self._fit_rms)
+            med = r[n // 2] if n % 2 else 0.5 * (r[n // 2 - 1] + r[n // 2])
+            self._next_share = min(1.0, (med / (self.cfg.temporal_full_residual_mm * 1e-3)) ** 2)
+
+    def _set_share(self, share: float) -> None:
+        if share != self._share:
+            for r in (self.refiner, self._refiner_fixed):
+                if r is not None:
+                    r.set_w_temporal(self._w_temporal * share)
+            self._share = share
 
     @property
     def betas(self) -> np.ndarray:
@@ -556,11 +599,14 @@ class StreamingFitter:
                 init = self._to_frame(start, Q)
             X = X @ Q
             views = [dataclasses.replace(v, R=v.R @ Q) for v in views]
+        if warm:
+            self._set_share(self.temporal_share)
         fd = FrameData(X, conf, views, theta_prev=init.theta if warm else None, shape_prior=sp)
         t1 = time.perf_counter()
         st, fk = self._solve(init, fd)
         gated = None  # the frame's data with keypoints gated before the re-init check (first)
-        if warm and (rms := self._rms(st, fk, X, conf)) > REINIT_RMS_M:
+        checked = (st, self._rms(st, fk, X, conf)) if warm else None  # (also the window's, when kept)
+        if checked is not None and (rms := checked[1]) > REINIT_RMS_M:
             warm_fit = (st, fk, fd, rms)
             if (gated := self._gate_outliers(st, fk, fd, GATE_FIRST_FRAC)) is not None:
                 first = (fd.conf > 0) & (gated.conf == 0)
@@ -621,6 +667,8 @@ class StreamingFitter:
             return self._lose(kp, t0)
         self._lost = False
         self._update_shape(st, fd)
+        if qs is not None and self.cfg.temporal_full_residual_mm > 0:  # (refined: X in the fit's axes)
+            self._note_residual(st, fk, X, fd.conf, checked[1] if checked is not None and checked[0] is st else None)
         self._prev_q = None
         if qs is not None:
             self._prev_q = (qs, st, Q)  # the solution in the axes it was fitted in

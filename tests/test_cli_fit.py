@@ -329,14 +329,20 @@ def _motion_keypoints(T, seed, noise_m):
 def test_smoothing_removes_the_causal_lag(seed):
     """The offline fit (forward, backward, two-sided sweep) against the causal pass alone, on
     a moving person: exact keypoints are followed closer (no lag behind the motion) and with
-    20 mm noise the joints are nearer the truth (each frame uses both neighbours)."""
+    20 mm noise the joints are nearer the truth (each frame uses both neighbours). (The lag is
+    the temporal term's at its full weight, ``temporal_full_residual_mm = 0``: by default the
+    term fades on keypoints the body explains to a few mm, and the causal pass lags less.)"""
     cfg = FittingConfig(fit_shape=False)
     body, th, trans, kp, _ = _motion_keypoints(20, seed, 0.0)
-    err = {}
+    err, faded = {}, {}
     for smooth in (False, True):
-        out = fit_sequence({"kp3d": kp}, body, cfg, smooth=smooth)
+        out = fit_sequence({"kp3d": kp}, body, cfg.model_copy(update={"temporal_full_residual_mm": 0.0}),
+                           smooth=smooth)  # fmt: skip
         err[smooth] = np.linalg.norm(out["kp3d_fit"] - kp, axis=-1).mean()
+        faded[smooth] = np.linalg.norm(fit_sequence({"kp3d": kp}, body, cfg, smooth=smooth)["kp3d_fit"] - kp,
+                                       axis=-1).mean()  # fmt: skip
     assert err[True] < 0.85 * err[False]
+    assert faded[False] < 0.8 * err[False] and faded[True] < err[True], (err, faded)  # (0.67-0.88x here)
     body, th, trans, kp, noisy = _motion_keypoints(20, seed, 0.02)
     gt = body.joints(th.reshape(20, 72), None, trans)
     for smooth in (False, True):

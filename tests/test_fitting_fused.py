@@ -250,3 +250,30 @@ def test_jacobi_kabsch_matches_lapack_kabsch():
             np.testing.assert_allclose(R2, R1, atol=1e-9, err_msg=str(i))
             np.testing.assert_allclose(R2 @ R2.T, np.eye(3), atol=1e-12)
             assert np.linalg.det(R2) > 0
+
+
+def test_a_new_temporal_weight_is_the_one_a_refiner_built_with_it_has(toy):
+    """``set_w_temporal`` (the streaming fitter's share of the weight, each frame): a refiner
+    given new weights solves as one built with them, compiled and reference (whose Hessian
+    diagonal carries the weight), and a weight of 0 drops the term."""
+    kama = Kama(toy)
+    rng = np.random.default_rng(31)
+    w = TEMPORAL_W * rng.uniform(0.1, 0.9, 72)
+    moved = Refiner(toy, kin=kama.kin, w_temporal=TEMPORAL_W, w_2d=1e-3)
+    moved.set_w_temporal(w)
+    built = Refiner(toy, kin=kama.kin, w_temporal=w, w_2d=1e-3)
+    none = Refiner(toy, kin=kama.kin, w_temporal=0.0, w_2d=1e-3)
+    for _ in range(2):
+        st, fd = _frame(built, rng)
+        for solve in ("solve_lm", "solve_lm_reference"):
+            a, ia = getattr(moved, solve)(st, fd, iters=5)
+            b, ib = getattr(built, solve)(st, fd, iters=5)
+            assert ia.cost == ib.cost and np.array_equal(a.theta, b.theta), solve
+        moved.set_w_temporal(0.0)
+        for solve in ("solve_lm", "solve_lm_reference"):
+            a, ia = getattr(moved, solve)(st, fd, iters=5)
+            b, ib = getattr(none, solve)(st, fd, iters=5)
+            assert ia.cost == ib.cost and np.array_equal(a.theta, b.theta), solve
+        moved.set_w_temporal(w)
+    with pytest.raises(ValueError, match="w_temporal"):
+        moved.set_w_temporal(np.full(72, np.nan))

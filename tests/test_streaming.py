@@ -592,3 +592,40 @@ def test_the_ankles_and_feet_are_pulled_harder_towards_the_previous_pose():
     ratio = m4[feet] / m1[feet]  # (0.65-0.77 here; the noise they no longer follow moves the knees and hips a little)
     assert ratio.mean() < 0.8 and ratio.max() < 0.9, (m1[feet], m4[feet])
     assert np.mean(errs4[5:]) < 0.02 and np.mean(errs4[5:]) < np.mean(errs1[5:]) + 0.002, (errs1, errs4)
+
+
+def _fit_motion(toy, cfg, noise_m, T=40, seed=4):
+    """A smooth motion's keypoints (``noise_m`` of 3D RMS noise) fitted frame by frame ->
+    (poses (T, 24, 3), the temporal share on each frame (T,), mean keypoint error after 10 frames)."""
+    th, trans = _motion(T, seed=seed)
+    rng = np.random.default_rng(seed)
+    f = StreamingFitter(toy, cfg)
+    poses, share, errs = [], [], []
+    for t in range(T):
+        kp = _kp(toy, th[t], trans[t], t)
+        x = kp.xyz_m + rng.normal(scale=noise_m / np.sqrt(3), size=(26, 3))
+        share.append(f.temporal_share)  # (the share this frame is fitted with)
+        p = f.fit(Keypoints3D(timestamp_ns=t, xyz_m=x, conf=np.ones(26), frame=kp.frame, seq=t))
+        poses.append(p.pose_aa)
+        errs.append(np.linalg.norm(p.keypoints_m - kp.xyz_m, axis=1).mean())
+    return np.array(poses), np.array(share), float(np.mean(errs[10:]))
+
+
+def test_the_temporal_term_fades_where_the_body_explains_the_keypoints(toy):
+    """Keypoints the body fits to a few mm carry little noise for the temporal term to hold
+    back, only its lag behind a moving body: its weight falls as (residual /
+    ``temporal_full_residual_mm``)^2. Exact keypoints of a motion: the share falls once five
+    frames are fitted and the fit follows closer than at the full weight. With 20 mm of noise
+    (real footage fits to 12 mm or more) the share stays 1: the same poses, bit for bit."""
+    cfg = FittingConfig(iters=5, solver="lm", fit_shape=False)
+    assert cfg.temporal_full_residual_mm == 5.0
+    full = cfg.model_copy(update={"temporal_full_residual_mm": 0.0})
+    _, share, err = _fit_motion(toy, cfg, 0.0)
+    _, share_full, err_full = _fit_motion(toy, full, 0.0)
+    assert (share[:5] == 1.0).all() and share[5:].max() < 0.5, share
+    assert (share_full == 1.0).all()
+    assert err < 0.8 * err_full, (err, err_full)
+    poses, share, _ = _fit_motion(toy, cfg, 0.02)
+    poses_full, _, _ = _fit_motion(toy, full, 0.02)
+    assert (share == 1.0).all(), share
+    np.testing.assert_array_equal(poses, poses_full)
