@@ -217,3 +217,168 @@ def test_a_reply_that_is_not_the_daemons_is_a_clear_error(tmp_path, capsys, repl
         srv.close()
     err = capsys.readouterr().err
     assert f"control socket {path}: bad reply" in err and "Traceback" not in err
+
+
+# ------------------------------------------------------- requests and replies on the wire
+def _raw(sock, data: bytes, shut: bool = False) -> dict:
+    import json
+
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as c:
+        c.settimeout(5)
+        c.connect(str(sock))
+        c.sendall(data)
+        if shut:
+            c.shutdown(socket.SHUT_WR)
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = c.recv(4096)
+            if not chunk:
+                break
+            buf += chunk
+    return json.loads(buf)
+
+
+def test_a_request_that_is_not_json_is_refused_and_the_server_answers_on(tmp_path):
+    """A client's broken JSON is an ``ok: false`` naming it a bad request, not a dropped
+    connection; a bare word without its newline (a client that closes its side) is a command;
+    the server answers the next client as before."""
+    sock = tmp_path / "run" / "control.sock"
+    t = Target()
+    srv = start_control(t, sock)
+    try:
+        r = _raw(sock, b'{"cmd": "estop"\n')
+        assert r["ok"] is False and r["error"].startswith("bad request:") and not t.estopped
+        assert _raw(sock, b"estop", shut=True)["estop"] is True and t.estopped
+        assert send_command("status", sock)["estop"] is True
+    finally:
+        srv.stop()
+
+
+def test_stats_that_json_cannot_write_are_sent_as_text_not_refused(tmp_path):
+    """A sink's stats with values json cannot write (a path, a float32) still make a status
+    reply: those values as their text, the rest as they are."""
+    from pathlib import Path
+
+    import numpy as np
+
+    class Odd(Target):
+        def stats(self):
+            bvh = {"path": Path("/data/take.bvh"), "rate": np.float32(0.5), "sent": 3}
+            return {"sinks": {"bvh": bvh}}
+
+    sock = tmp_path / "run" / "control.sock"
+    srv = start_control(Odd(), sock)
+    try:
+        r = send_command("status", sock)
+    finally:
+        srv.stop()
+    assert r["ok"] and r["sinks"] == {"bvh": {"path": "/data/take.bvh", "rate": "0.5", "sent": 3}}
+
+
+def test_a_reply_that_is_not_json_is_a_clear_error(tmp_path):
+    import threading
+
+    from mocapd.daemon.errors import MocapError
+
+    d = tmp_path / "run"
+    d.mkdir(mode=0o700)
+    path = d / "control.sock"
+    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    srv.bind(str(path))
+    srv.listen(1)
+
+    def answer():
+        conn, _ = srv.accept()
+        with conn:
+            conn.recv(1000)
+            conn.sendall(b"LATCHED\n")
+
+    th = threading.Thread(target=answer, daemon=True)
+    th.start()
+    try:
+        with pytest.raises(MocapError, match=f"control socket {path}: bad reply 'LATCHED'"):
+            send_command("estop", path)
+    finally:
+        th.join(5)
+        srv.close()
+
+
+def test_a_runtime_folder_that_is_a_file_is_refused_naming_it(tmp_path):
+    """MOCAPD_RUNTIME_DIR (or --socket) pointing into a file: the client says the folder is
+    not one, instead of "no running mocapd"."""
+    from mocapd.daemon.control import UnsafeRuntimeDir
+
+    f = tmp_path / "run"
+    f.write_text("not a folder\n")
+    with pytest.raises(UnsafeRuntimeDir, match=f"control folder {f} is not a folder"):
+        send_command("status", f / "control.sock")
+
+
+def test_stop_after_the_socket_file_was_removed_still_releases_the_lock(tmp_path):
+    """Someone removed the socket file (a tmp cleaner): stop does not fail, and the next
+    daemon can start there."""
+    sock = tmp_path / "run" / "control.sock"
+    srv = start_control(Target(), sock)
+    sock.unlink()
+    srv.stop()
+    start_control(Target(), sock).stop()
+
+
+def test_a_lock_held_by_a_process_whose_pid_cannot_be_read_still_refuses(tmp_path):
+    """The lock file's holder wrote no pid (or garbage): a second daemon is still refused,
+    without a pid in the message."""
+    import fcntl
+
+    d = tmp_path / "run"
+    d.mkdir(mode=0o700)
+    (d / "control.lock").write_text("not a pid\n")
+    fd = os.open(d / "control.lock", os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ControlInUse, match="^another mocapd already serves") as ei:
+            start_control(Target(), d / "control.sock")
+        assert ei.value.pid is None and not (d / "control.sock").exists()
+    finally:
+        os.close(fd)
+
+
+def test_a_stale_replay_socket_is_removed_only_when_it_is_one(tmp_path):
+    """remove_stale_replay_socket takes away a dead replay's socket and nothing else: never
+    the daemon's control.sock, never that of a process that runs, never a file that is not a
+    socket or one that something listens on."""
+    import subprocess
+    import sys
+
+    from mocapd.daemon.control import control_sockets, remove_stale_replay_socket
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    dead = p.pid
+    d = tmp_path / "run"
+    d.mkdir(mode=0o700)
+
+    def bound(name, listen=False):
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.bind(str(d / name))
+        if listen:
+            s.listen(1)
+            return s
+        s.close()
+        return None
+
+    bound("control.sock")
+    bound(f"replay-{os.getpid()}.sock")  # this process runs
+    (d / f"replay-{dead}-1.sock").write_text("a file, not a socket\n")
+    live = bound(f"replay-{dead}-2.sock", listen=True)  # (its pid gone, but something answers)
+    bound(f"replay-{dead}.sock")
+    try:
+        own = f"replay-{os.getpid()}.sock"
+        kept = [d / n for n in ("control.sock", own, f"replay-{dead}-1.sock", f"replay-{dead}-2.sock")]
+        assert [remove_stale_replay_socket(k) for k in kept] == [False] * 4
+        assert all(os.path.lexists(k) for k in kept)
+        assert remove_stale_replay_socket(d / f"replay-{dead}.sock") is True
+        assert not os.path.lexists(d / f"replay-{dead}.sock")
+        assert remove_stale_replay_socket(d / f"replay-{dead}.sock") is False  # (already gone)
+    finally:
+        live.close()
+    assert control_sockets(tmp_path / "nothing") == []
