@@ -536,3 +536,39 @@ def test_status_of_an_invalid_config_with_port_0_reads_the_address_the_daemon_no
         assert "is not valid" in out.err and "127.0.0.1:0 as written" in out.err and "9478" not in out.err
     finally:
         srv.close()
+
+
+@pytest.mark.parametrize("text", ["[metrics\nport = 9999\n", "metrics = 3\n"])
+def test_status_with_a_config_whose_metrics_cannot_be_read_tries_the_default_port(tmp_path, capsys, monkeypatch, text):
+    """A config that is not TOML at all, or whose [metrics] is not a table: status names the
+    file as not valid and reads the default endpoint, not a traceback."""
+    from mocapd.daemon import metrics
+    from mocapd.daemon.errors import MocapError
+
+    urls = []
+
+    def refused(url, timeout=2.0):
+        urls.append(url)
+        raise MocapError(f"cannot reach the daemon's metrics at {url}")
+
+    monkeypatch.setattr(metrics, "scrape", refused)
+    cfg = _write(tmp_path, text)
+    assert cli_main(["status", "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert urls == ["http://127.0.0.1:9478/metrics"]
+    assert f"{cfg} is not valid" in err and "127.0.0.1:9478 as written" in err, err
+
+
+def test_status_with_a_config_shows_the_refine_workers_state(tmp_path, capsys, monkeypatch):
+    """`mocapd status -c` prints the background refinement worker's line after the table when
+    its queue folder has a status."""
+    from mocapd.daemon import metrics
+    from mocapd.daemon.refine_queue import RefineQueue
+
+    monkeypatch.setattr(metrics, "scrape", lambda url, timeout=2.0: {})
+    monkeypatch.setattr(metrics, "format_status", lambda m: "TABLE")
+    RefineQueue(tmp_path / "q").write_status(state="idle", pid=os.getpid())
+    cfg = _write(tmp_path, CAMERA + '[refine]\nqueue_dir = "q"\n')
+    assert cli_main(["status", "--config", str(cfg)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "TABLE" and out[1].startswith(f"refine: worker idle (pid {os.getpid()}"), out
