@@ -539,7 +539,7 @@ def test_status_of_an_invalid_config_with_port_0_reads_the_address_the_daemon_no
 
 
 @pytest.mark.parametrize("text", ["[metrics\nport = 9999\n", "metrics = 3\n"])
-def test_status_with_a_config_whose_metrics_cannot_be_read_tries_the_default_port(tmp_path, capsys, monkeypatch, text):
+def test_status_unreadable_metrics_reads_the_default(tmp_path, capsys, monkeypatch, text):
     """A config that is not TOML at all, or whose [metrics] is not a table: status names the
     file as not valid and reads the default endpoint, not a traceback."""
     from mocapd.daemon import metrics
