@@ -372,8 +372,8 @@ def test_a_stale_replay_socket_is_removed_only_when_it_is_one(tmp_path):
     live = bound(f"replay-{dead}-2.sock", listen=True)  # (its pid gone, but something answers)
     bound(f"replay-{dead}.sock")
     try:
-        own = f"replay-{os.getpid()}.sock"
-        kept = [d / n for n in ("control.sock", own, f"replay-{dead}-1.sock", f"replay-{dead}-2.sock")]
+        names = ("control.sock", f"replay-{os.getpid()}.sock")
+        kept = [d / n for n in names + (f"replay-{dead}-1.sock", f"replay-{dead}-2.sock")]
         assert [remove_stale_replay_socket(k) for k in kept] == [False] * 4
         assert all(os.path.lexists(k) for k in kept)
         assert remove_stale_replay_socket(d / f"replay-{dead}.sock") is True
