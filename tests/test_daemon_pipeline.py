@@ -24,6 +24,7 @@ from daemon_fakes import (  # noqa: E402
     fake_lift,
     fake_triangulate,
     make_components,
+    run_to_end,
     wait_until,
 )
 
@@ -1747,3 +1748,138 @@ def test_a_calibration_of_intrinsics_only_is_refused_for_a_rig_naming_why():
     # one camera of such a file is a single view: nothing to triangulate, nothing refused
     comp = make_components(FakeRig(fps=100), [FakeSink()], FakeFitter(), {"cam0": calib["cam0"]})
     assert set(Pipeline(config(1, calibrated=True), comp).calibration) == {"cam0"}
+
+
+# ------------------------------------------------- a stage's fault costs its frame, not the daemon
+def _every_third_raises(fn, exc=RuntimeError("stage fault")):
+    """``fn`` raising ``exc`` at its 3rd, 6th, ... call (a part with an occasional fault)."""
+    calls = [0]
+
+    def flaky(*a, **k):
+        calls[0] += 1
+        if calls[0] % 3 == 0:
+            raise exc
+        return fn(*a, **k)
+
+    return flaky, calls
+
+
+@pytest.mark.parametrize("stage", ["perception", "pose filter", "sinks", "on_result"])
+def test_a_fault_in_one_stage_costs_its_frames_not_the_pipeline(stage):
+    """A detector, the pose filter, the fan-out's publish or the result callback that raises
+    now and then: the frame it raised on goes without (its keypoints, its pose, its result),
+    every later frame still comes through, and the replay ends (no stage thread died)."""
+    from daemon_fakes import FakeDetector
+
+    rig = FakeRig(fps=60, n_frames=30, file_time=True)
+    sink = FakeSink(queue_len=100)
+    comp = make_components(rig, [sink])
+    out = []
+    on_result = out.append
+    if stage == "perception":
+
+        class Flaky(FakeDetector):
+            def __init__(self, *a, **k):
+                super().__init__(*a, **k)
+                self.process, _ = _every_third_raises(self.process)
+
+        comp.make_detector = Flaky
+    elif stage == "sinks":
+        fan = comp.make_fanout
+
+        def make_fanout(sinks):
+            f = fan(sinks)
+            f.publish, _ = _every_third_raises(f.publish, OSError("sink gone"))
+            return f
+
+        comp.make_fanout = make_fanout
+    elif stage == "on_result":
+        on_result, _ = _every_third_raises(out.append)
+    pipe = Pipeline(config(1, filter={"enabled": True, "target": "pose"}), comp, lossless=True,
+                    on_result=on_result)  # fmt: skip
+    if stage == "pose filter":
+        pipe._filter_pose, _ = _every_third_raises(pipe._filter_pose)
+    pipe.start()
+    try:
+        assert pipe.wait_done(10), f"a fault in {stage} ended the replay"
+    finally:
+        pipe.stop(2)
+    every_third = [i % 3 != 2 for i in range(30)]
+    posed = [r.pose is not None for r in out]
+    if stage in ("perception", "pose filter"):  # the frames it raised on: no pose, the rest theirs
+        assert posed == every_third and sink.submitted == 20
+    elif stage == "sinks":  # every pose made, those the fan-out raised on not sent
+        assert all(posed) and len(out) == 30 and sink.submitted == 20
+    else:  # the results the callback raised on are its loss alone
+        assert all(posed) and len(out) == 20 and sink.submitted == 30
+
+
+def test_a_listener_that_raises_costs_nothing_else():
+    """A frame or pose listener (the preview's) that raises is counted; the sinks still get
+    every pose and the other listeners theirs (the latest: listeners may skip)."""
+    rig = FakeRig(fps=60, n_frames=20, file_time=True)
+    sink = FakeSink(queue_len=100)
+    pipe = Pipeline(config(1), make_components(rig, [sink]), lossless=True)
+    seen = []
+
+    def broken(_):
+        raise ValueError("listener fault")
+
+    pipe.add_frame_listener(broken)
+    pipe.add_pose_listener(broken)
+    pipe.add_pose_listener(seen.append)
+    run_to_end(pipe)
+    assert sink.submitted == 20 and pipe._dispatch.errors >= 2
+    assert seen and seen[-1].timestamp_ns == int(19 * 1e9 / 60)  # (the last frame's pose)
+
+
+def test_a_driver_that_raises_on_read_is_opened_again_and_one_that_raises_eof_ends():
+    """A live camera's driver raising something other than a DeviceError from read (a bug in
+    it) is closed, opened again, and its frames come through again; a file source that says
+    its end with EOFError ends as at its end, not on a fault."""
+    rig = FakeRig(fps=100)
+    sink = FakeSink(queue_len=1000)
+    comp = make_components(rig, [sink])
+    opened = rig.open_camera
+
+    def open_camera(cfg, model=None):
+        cam = opened(cfg, model)
+        read = cam.read
+
+        def bad_once(timeout):
+            if rig.opens[cam.name] == 1 and cam.seq >= 5:
+                raise ZeroDivisionError("division by zero")
+            return read(timeout)
+
+        cam.read = bad_once
+        return cam
+
+    comp.open_camera = open_camera
+    pipe = Pipeline(config(1), comp)
+    pipe.start()
+    try:
+        assert wait_until(lambda: rig.opens["cam0"] == 2 and len(sink.received) > 10, 10)
+        assert pipe.stats()["cameras"]["cam0"]["reconnects"] == 1
+    finally:
+        pipe.stop(2)
+
+    rig = FakeRig(fps=60, n_frames=10, file_time=True)
+    comp = make_components(rig, [FakeSink(queue_len=100)])
+    opened = rig.open_camera
+
+    def open_file(cfg, model=None):
+        cam = opened(cfg, model)
+        read = cam.read
+
+        def eof(timeout):
+            if cam.seq >= rig.n_frames:
+                raise EOFError("end of file")
+            return read(timeout)
+
+        cam.read = eof
+        return cam
+
+    comp.open_camera = open_file
+    pipe = Pipeline(config(1), comp, lossless=True)
+    cams = run_to_end(pipe, 10)["cameras"]
+    assert pipe.published == 10 and pipe.source_faults == {} and rig.opens["cam0"] == 1, cams
