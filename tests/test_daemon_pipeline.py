@@ -1883,3 +1883,41 @@ def test_a_driver_that_raises_on_read_is_opened_again_and_one_that_raises_eof_en
     pipe = Pipeline(config(1), comp, lossless=True)
     cams = run_to_end(pipe, 10)["cameras"]
     assert pipe.published == 10 and pipe.source_faults == {} and rig.opens["cam0"] == 1, cams
+
+
+def test_sinks_whose_stop_fails_are_reported_and_the_rest_of_the_shutdown_goes_on(caplog):
+    """The fan-out's stop raising (a sink's port gone as it eased to neutral): stop says it
+    did not stop cleanly (False) instead of raising, and the listeners are still stopped;
+    a sink whose stats raise leaves the others' in stats()."""
+    rig = FakeRig(fps=60, n_frames=10, file_time=True)
+
+    class BadStats(FakeSink):
+        def stats(self):
+            raise OSError("port gone")
+
+    good, bad = FakeSink("good", queue_len=100), BadStats("bad", queue_len=100)
+    comp = make_components(rig, [good, bad])
+    fan = comp.make_fanout
+
+    def make_fanout(sinks):
+        f = fan(sinks)
+        stop = f.stop
+
+        def failing_stop(timeout=2.0):
+            stop(timeout)
+            raise OSError("write failed: port gone")
+
+        f.stop = failing_stop
+        return f
+
+    comp.make_fanout = make_fanout
+    pipe = Pipeline(config(1), comp, lossless=True)
+    pipe.start()
+    try:
+        assert pipe.wait_done(10)
+        assert set(pipe.stats()["sinks"]) == {"good"}
+    finally:
+        with caplog.at_level("ERROR"):
+            assert pipe.stop(2) is False
+    assert "sinks: stop failed: write failed: port gone" in caplog.text
+    assert good.safe_state and not pipe._dispatch._t.is_alive()
