@@ -1491,3 +1491,38 @@ def test_mocapd_run_whose_file_cameras_end_on_a_fault_exits_non_zero(tmp_path, c
     assert run([good, bad], loop=(bad,)) == 1
     line = next(r.getMessage() for r in caplog.records if "every source ended" in r.getMessage())
     assert "v1" in line and ("cannot be decoded" in line or "no such file" in line), line
+
+
+def test_a_metrics_host_that_is_no_address_here_is_reported_naming_the_key(tmp_path, caplog):
+    """[metrics] host set to an address this machine does not have (not a taken port): the
+    error names the host and port keys and the file, and the endpoint is retried, not fatal."""
+    from mocapd.daemon.config import load_config
+
+    path = write_cfg(tmp_path / "m.toml", metrics="true")
+    path.write_text(path.read_text().replace("port = 0", 'host = "192.0.2.1"\nport = 0'))
+    svc = Service(path, make_components(FakeRig()), Notifier(env={}))
+    svc.cfg = load_config(path)
+    with caplog.at_level("ERROR"):
+        svc._start_metrics(svc.cfg)
+    assert svc.metrics_server is None and "metrics" in svc.endpoints_down
+    assert f"check [metrics] host = '192.0.2.1' and port = 0 in {path}" in caplog.text
+    assert "port is taken" not in caplog.text
+
+
+def test_a_pipeline_that_fails_to_build_at_start_leaves_no_control_socket_behind(tmp_path):
+    """The first build fails (the model file missing): the daemon ends with the error, and its
+    control socket is gone with it (the next daemon starts there; `mocapd estop` finds none)."""
+    from mocapd.daemon.control import start_control
+    from mocapd.daemon.errors import ModelError
+
+    comp = make_components(FakeRig())
+
+    def no_detector(cfg, with_mask=False):
+        raise ModelError("model file missing")
+
+    comp.make_detector = no_detector
+    svc = Service(write_cfg(tmp_path / "m.toml"), comp, Notifier(env={}))
+    with pytest.raises(ModelError, match="model file missing"):
+        svc.run()
+    assert svc.control is None and not (tmp_path / "run" / "control.sock").exists()
+    start_control(object(), tmp_path / "run" / "control.sock").stop()  # (its lock released)
