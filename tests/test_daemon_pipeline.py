@@ -1921,3 +1921,25 @@ def test_sinks_whose_stop_fails_are_reported_and_the_rest_of_the_shutdown_goes_o
             assert pipe.stop(2) is False
     assert "sinks: stop failed: write failed: port gone" in caplog.text
     assert good.safe_state and not pipe._dispatch._t.is_alive()
+
+
+def test_a_stage_fault_that_repeats_is_logged_in_full_a_few_times_then_every_hundredth(caplog):
+    """A fault the daemon names (MocapError) is one line, without a traceback; another comes
+    with its traceback the first 3 times; after that only every 100th, with the count (no log
+    spin from a stage that fails at every frame)."""
+    from mocapd.daemon.errors import DeviceIOError
+    from mocapd.daemon.pipeline import _errors, _stage_error
+
+    for where in ("test stage named", "test stage bug"):
+        _errors.pop(where, None)  # (the counts are the process's)
+    with caplog.at_level("ERROR"):
+        _stage_error("test stage named", DeviceIOError("cam0: read failed"))
+        for _ in range(200):
+            _stage_error("test stage bug", ZeroDivisionError("division by zero"))
+    named = [r for r in caplog.records if r.getMessage().startswith("test stage named")]
+    assert [(r.getMessage(), r.exc_info) for r in named] == [("test stage named: cam0: read failed",
+                                                               None)]  # fmt: skip
+    bug = [r for r in caplog.records if r.getMessage().startswith("test stage bug")]
+    assert [r.exc_info is not None for r in bug] == [True, True, True, False, False]
+    assert [r.getMessage() for r in bug[3:]] == [f"test stage bug: {n} failures so far, latest: division by zero"
+                                                 for n in (100, 200)]  # fmt: skip
