@@ -591,3 +591,87 @@ def test_a_long_recovery_does_not_hold_up_a_live_take(tmp_path, monkeypatch):
     assert s.stats()["drops"] == 0
     assert np.load(tmp_path / "take-2.npz")["poses"].shape == (100, 72)
     assert np.load(tmp_path / "take.npz")["poses"].shape == (20, 72)  # recovered before stop returned
+
+
+@pytest.mark.parametrize(
+    "head, what",
+    [
+        (
+            '{"magic": "mocapd-amass-journal", "version": 2, "n_betas": 10}',
+            "not a version 1 journal",
+        ),
+        ('{"magic": "mocapd-amass-journal", "version": 1, "n_betas": 0}', "n_betas 0"),
+        ('{"magic": "mocapd-amass-journal", "version": 1, "n_betas": 10, "gender": 3}', "gender 3"),
+        ('{"magic": "mocapd-amass-journal", "version": 1, "n_betas": 10, "body": 5}', "body 5"),
+    ],
+)
+def test_a_journal_header_of_another_version_or_bad_values_is_named(tmp_path, head, what):
+    """A damaged or foreign header: RecordingError naming the file and the value, not a
+    record layout guessed from it (n_betas 0 is no layout at all)."""
+    j = tmp_path / "take.npz.partial"
+    j.write_bytes(head.encode() + b"\n" + b"\0" * 64)
+    with pytest.raises(
+        RecordingError, match=rf"take\.npz\.partial: not an mocapd AMASS journal \({what}\)"
+    ):
+        read_journal(j)
+    assert j.exists()
+
+
+def test_a_nonfinite_pose_is_skipped_and_the_take_keeps_the_others(tmp_path):
+    """A NaN pose (a fit that diverged) is counted and left out; the frames around it are
+    all in the npz, no NaN among them."""
+    good = _poses(12)
+    (s,) = build_sinks([OutputConfig(kind="amass", path="nan.npz")], config_dir=tmp_path)
+    s.start()
+    feed(
+        s,
+        good[:6]
+        + [make_pose(np.full((24, 3), np.nan), t_ns=good[5].timestamp_ns + 5_000_000)]
+        + good[6:],
+    )
+    s.stop(2.0)
+    z = np.load(tmp_path / "nan.npz")
+    assert s.stats()["skipped_nonfinite"] == 1 and s.stats()["frames"] == 12
+    np.testing.assert_array_equal(z["timestamps_ns"][~z["filled"]], [p.timestamp_ns for p in good])
+    assert np.isfinite(z["poses"]).all() and np.isfinite(z["trans"]).all()
+
+
+def test_a_disk_full_at_the_close_keeps_the_journal_and_names_it(tmp_path, monkeypatch, caplog):
+    """The disk fills after part of the take reached the journal: the close says how many
+    frames never reached it and where the rest is; the journal is whole and recoverable."""
+    state = disk_full_switch(monkeypatch, amass)
+    monkeypatch.setattr(amass, "FLUSH_S", 0.0)
+    (s,) = build_sinks([OutputConfig(kind="amass", path="full.npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, _poses(30))
+    j = tmp_path / "full.npz.partial"
+    assert wait_until(
+        lambda: j.exists() and (read_journal(j)[1] is not None and len(read_journal(j)[1]) == 30),
+        10,
+    )
+    state["full"] = True
+    feed(s, _poses(8, t0=10**9))
+    assert wait_until(lambda: s.stats()["frames"] == 38, 10)
+    with caplog.at_level("ERROR"):
+        s.stop(2.0)
+    assert "8 frames could not be written; the rest of the take is in" in caplog.text
+    assert "full.npz.partial (mocapd recover)" in caplog.text
+    assert not (tmp_path / "full.npz").exists() and j.exists()
+    assert "8 frames" in (s.data_lost() or "")
+    state["full"] = False
+    p, _why = recover(j)
+    assert p == tmp_path / "full.npz" and np.load(p)["poses"].shape == (30, 72)
+
+
+def test_a_file_put_on_the_takes_name_meanwhile_is_kept_and_the_take_goes_beside_it(tmp_path):
+    """Another program wrote the take's npz name while the take ran: that file is left as it
+    is, the take is written under the next free name."""
+    (s,) = build_sinks([OutputConfig(kind="amass", path="take.npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, _poses(10))
+    assert wait_until(lambda: s.stats()["frames"] == 10, 10)
+    (tmp_path / "take.npz").write_bytes(b"someone else's")
+    s.stop(2.0)
+    assert (tmp_path / "take.npz").read_bytes() == b"someone else's"
+    assert Path(s.stats()["path"]).name == "take-2.npz"
+    assert np.load(tmp_path / "take-2.npz")["poses"].shape == (10, 72)
