@@ -1217,3 +1217,82 @@ def test_a_rig_that_does_not_fit_is_told_the_rate_that_does():
 
     assert "(rate_hz 154 or lower fits;" in does_not_fit("legs", cubemars(500))
     assert cubemars(154).fits and not cubemars(155).fits
+
+
+def _unplug(s) -> list:
+    """The port's writes fail as an unplugged USB adapter's do (EIO); the attempts are listed."""
+    tries = []
+
+    def write(data):
+        tries.append(bytes(data))
+        raise OSError(5, "Input/output error")
+
+    s.driver.link.serial.write = write
+    return tries
+
+
+def test_a_port_lost_while_leaving_the_estop_is_reconnected_not_driven():
+    """The adapter goes at the e-stop clear (the enable's Set Speed fails): the link counts
+    as lost and is reconnected after the back-off; no target goes out on the dead link, and
+    after the reconnect the targets are within min..max."""
+    s = hw_sink("maestro", 3, ramp_s=0.1)
+    t = track_bent(s, 10)
+    s.estop("test")
+    s._tick(t)
+    assert s.safe_offs == 1
+    drain(s)
+    tries = _unplug(s)
+    s.latch.clear()
+    s.submit(make_pose(np.full((24, 3), 0.3)))
+    s._tick(t + 0.01)
+    assert len(tries) == 1 and tries[0][0] == 0x87  # the enable's Set Speed, then nothing more
+    assert not s.connected and s.driver.link.serial is None
+    assert "Input/output error" in s.last_error and not s.latch.tripped
+    s.submit(make_pose(np.full((24, 3), 0.3)))
+    s._tick(t + 0.5)  # past the back-off: a fresh port
+    assert s.connected
+    (f,) = decode_compact(drain(s), {})
+    assert all(c.min <= f[c.index] <= c.max for c in s.cfg.channels)
+
+
+def track_bent(s, n: int, dt: float = 0.01) -> float:
+    t = 0.0
+    for _ in range(n):
+        s.submit(make_pose(np.full((24, 3), 0.3)))
+        s._tick(t)
+        t += dt
+    return t
+
+
+def test_a_stop_on_a_port_that_went_away_tries_the_ease_once_and_still_closes():
+    """The port goes just before a clean stop: the ease to neutral stops at its first failed
+    step (it does not keep writing to a dead port until its deadline), the safe-off is still
+    tried, both faults are reported, and the link is closed."""
+    s = hw_sink("maestro", 2, rate_hz=50, ramp_s=0.1)
+    track_bent(s, 50, 0.02)
+    drain(s)
+    tries = _unplug(s)
+    sends, send = [], s.driver.send
+    s.driver.send = lambda cmds, now: (sends.append(cmds), send(cmds, now))[1]
+    offs, off = [], s.driver.safe_off
+    s.driver.safe_off = lambda: (offs.append(1), off())[1]
+    s.clock = time.monotonic
+    s.safety._t_prev = time.monotonic()
+    errors = s.errors
+    s._shutdown(2.0)
+    assert len(sends) == 1 and offs == [1] and len(tries) >= 2
+    assert s.errors == errors + 2 and "Input/output error" in s.last_error
+    assert not s.connected and s.driver.link.serial is None
+
+
+def test_ticks_failing_with_the_port_gone_still_latch_the_estop():
+    """Ticks keep failing (a bug) for the watchdog's time and the safe-off then fails too (the
+    port went): the latch holds, the failure is reported, the sink's thread goes on."""
+    s = hw_sink("maestro", 2, watchdog_s=0.3)
+    track_bent(s, 5)
+    _unplug(s)
+    s._tick_fault(TypeError("safety bug"), 1.0)
+    assert not s.latch.tripped
+    s._tick_fault(TypeError("safety bug"), 1.4)
+    assert s.latch.tripped and "internal fault: TypeError: safety bug" in s.latch.reason
+    assert "Input/output error" in s.last_error and s.safe_offs == 0
