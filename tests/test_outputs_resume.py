@@ -617,3 +617,24 @@ def test_an_odrive_that_does_not_answer_resumes_from_the_last_command_after_a_re
         assert s.connected and np.allclose(s.safety.output, before, atol=0.5 * 0.025)
     finally:
         s.driver.close()
+
+
+@needs_pty
+def test_a_dynamixel_read_beyond_its_channel_s_max_starts_at_the_limit(dxl, caplog):
+    """Servo 1 sits at 300 deg (3413 counts), beyond its channel's 90..270: the enable holds
+    it where it is (its Goal Position register set to the reading before the torque comes
+    on), and the sink's first goal is 270 deg (3072 counts), the limit: not the reading
+    (outside what the channel may be sent) and not neutral; the log names the channel."""
+    dxl.present.update({1: 3413, 2: 2500})
+    s = dxl_sink(dxl)
+    try:
+        with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+            s.submit(BENT)
+            s._tick(0.0)
+        assert wait_for(lambda: len(dxl.goals[1]) >= 2 and len(dxl.goals[2]) >= 2)
+        assert [dxl.goals[i][:2] for i in (1, 2)] == [[3413, 3072], [2500, 2500]]
+        assert s.safety.output[0] == pytest.approx(270.0)
+        msg = " ".join(r.getMessage() for r in caplog.records)
+        assert "ch0 at 299.971 read beyond min..max: the output starts at the limit" in msg
+    finally:
+        s._shutdown(0.05)
