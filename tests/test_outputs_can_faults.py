@@ -916,3 +916,70 @@ def test_outputs_that_each_fit_a_can_bus_but_not_together_are_noted_and_warned(c
     with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
         build_sinks([arms, other])
     assert "do not fit" not in caplog.text
+
+
+def test_nodes_that_never_take_the_e_stop_idle_are_a_device_fault_and_the_off_is_sent_again(
+    request, caplog
+):
+    """Every IDLE is lost (CAN Simple off, another axis id): the heartbeats say closed loop under
+    the e-stop past heartbeat_timeout_s. That is a device fault naming the node and what to
+    check; the link is reconnected and the off sent again; the latch holds throughout."""
+    chan = f"odf-{request.node.name}"
+    fake = FakeOdrive(chan, [1, 2])
+    s = sink_on("odrive", chan, heartbeat_timeout_s=0.3)
+    try:
+        t = _into_closed_loop(s, fake)
+        fake.lose_idle = 10**6
+        s.latch.trip("test")
+        with caplog.at_level(logging.WARNING, logger="mocapd"):
+            for k in range(100):  # up to 1 s of ticks, heartbeats every 0.05 s
+                s._tick(t)
+                if k % 5 == 0:
+                    fake.pump(estimates=False)
+                time.sleep(0.001)  # the fake's thread takes the frames
+                t += 0.01
+                if not s.connected:
+                    break
+        assert not s.connected, "the node's refusal was no fault"
+        assert "ODrive node 1 stays in closed loop" in s.last_error
+        assert "takes no Set_Axis_State (CAN Simple off, or its axis id)" in s.last_error
+        assert any("reconnecting" in r.getMessage() for r in caplog.records)
+        assert s.latch.tripped and s.stats()["state"] == "estop"
+        asked = fake.idle_asked
+        s._tick(t + 0.5)  # past the back-off: the reconnect under the latch sends the off again
+        assert s.connected and s.latch.tripped
+        assert wait_for(lambda: fake.idle_asked >= asked + 2)  # IDLE to both nodes again
+    finally:
+        s.driver.close()
+        fake.close()
+
+
+def test_outputs_on_one_can_bus_with_different_bitrates_are_noted():
+    """A bus has one bitrate: two outputs on it that give it two are noted (one of them would
+    open the bus at the wrong rate: error frames, a bus-off); on two buses nothing is said."""
+    from mocapd.drivers.outputs.hardware import budget_notes
+
+    arms = _cubemars_cfg("arms", "cbus0", 2, 50.0)
+    legs = _cubemars_cfg("legs", "cbus0", 2, 50.0).model_copy(update={"baudrate": 500_000})
+    notes = budget_notes([arms, legs])
+    assert notes == [
+        "outputs on CAN bus cbus0 (virtual) give it different bitrates: arms 1000000, "
+        "legs 500000 (a bus has one)"
+    ], notes
+    assert budget_notes([arms, legs.model_copy(update={"port": "cbus1"})]) == []
+
+
+def test_an_odrive_limit_a_float32_cannot_carry_is_a_config_error_naming_it():
+    """Set_Input_Pos carries a float32: a channel max of 1e40 turns cannot be sent at all. It is
+    refused when the output is built, naming the output, the limit and why, not at the first
+    command to reach it (a struct error in the sink's thread)."""
+    from mocapd.daemon.errors import ConfigError
+
+    chans = [c.model_copy(update={"max": 1e40}) for c in channels("odrive", 2)]
+    cfg = OutputConfig(kind="odrive", port="ofl0", interface="virtual", channels=chans)
+    with pytest.raises(
+        ConfigError,
+        match=r"output odrive: channel max values \[1e\+40, 1e\+40\] cannot be sent as "
+        r"odrive commands: float too large to pack",
+    ):
+        make_driver(cfg)
