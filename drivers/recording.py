@@ -582,9 +582,11 @@ class McapRecorder:
             self._closed = True
             self._stop.set()
             try:
-                self._write_metadata_locked(time.monotonic_ns())  # a recording without a message
-                self._w.finish()
-                self._f.close()
+                try:  # (the metadata: for a recording without a message)
+                    self._write_metadata_locked(time.monotonic_ns())
+                    self._w.finish()
+                finally:  # a failed close is not retried: the file is closed whatever happened
+                    self._f.close()
             except OSError as e:
                 raise RecordingError(f"closing {self.path}: {e}") from e
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -786,3 +787,86 @@ def test_a_calibration_that_does_not_decode_is_refused_naming_file_and_message(t
             rec._add_locked("/calibration", "mocapd.Calibration", payload, 0)
     with pytest.raises(RecordingError, match=rf"first.mcap: the calibration .* \({why}\)"):
         read_calibration(first)
+
+
+def _records(data: bytes) -> list[tuple[int, int, int]]:
+    """(offset, opcode, length) of the data section's records, from after the magic."""
+    out, pos = [], 8
+    while pos + 9 <= len(data):
+        op, length = struct.unpack_from("<BQ", data, pos)
+        out.append((pos, op, length))
+        if op == 0x02:  # the footer
+            break
+        pos += 9 + length
+    return out
+
+
+def test_a_recording_where_no_file_can_be_made_is_a_recording_error(tmp_path):
+    """The recording's folder cannot be made (a file stands where a folder should): the error
+    names the recording, not a bare OSError."""
+    (tmp_path / "takes").write_text("a file, not a folder")
+    with pytest.raises(
+        RecordingError, match=r"cannot create recording .*takes/a\.mcap: \[Errno \d+\]"
+    ):
+        McapRecorder(tmp_path / "takes" / "a.mcap")
+
+
+def test_a_disk_that_refuses_a_message_is_a_recording_error_and_the_recording_goes_on(
+    tmp_path, frames
+):
+    """The disk refuses a write (full): RecordingError names the recording and why; once there
+    is room again the recording goes on and the file reads whole, the refused frame missing."""
+    path = tmp_path / "r.mcap"
+    rec = McapRecorder(path)
+    rec.write_frame(frames[0])
+    real = rec._w.add_message
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    rec._w.add_message = full
+    with pytest.raises(RecordingError, match=rf"writing {path}: .*No space left on device"):
+        rec.write_frame(frames[1])
+    rec._w.add_message = real
+    for f in frames[2:]:
+        rec.write_frame(f)
+    rec.close()
+    r = read_recording(path)
+    assert r.complete and r.report.error is None
+    assert [f.timestamp_ns for f in r.frames["a"]] == [frames[k].timestamp_ns for k in (0, 2, 3, 4)]
+
+
+def test_a_disk_that_refuses_the_close_is_a_recording_error_and_the_recorder_is_closed(
+    tmp_path, frames
+):
+    """The summary and footer cannot be written (disk full at the stop): RecordingError names
+    the recording; the recorder counts as closed (a second close does not try again) and its
+    file is closed (it stayed open: a file handle lost at each failed stop or reload)."""
+    path = tmp_path / "r.mcap"
+    rec = McapRecorder(path)
+    rec.write_frame(frames[0])
+
+    def full():
+        raise OSError(28, "No space left on device")
+
+    rec._w.finish = full
+    with pytest.raises(RecordingError, match=rf"closing {path}: .*No space left on device"):
+        rec.close()
+    assert rec.closed and rec._f.closed
+    rec.close()
+
+
+def test_a_damaged_record_outside_the_chunks_ends_the_read_naming_its_byte(tmp_path, frames):
+    """A metadata record whose own fields are damaged (a length leading past its end) ends the
+    readable part there: the report names its byte and opcode; what came before is kept."""
+    path = tmp_path / "r.mcap"
+    with McapRecorder(path) as rec:
+        for f in frames:
+            rec.write_frame(f)
+    data = bytearray(path.read_bytes())
+    (pos, _, _), *_ = [r for r in _records(bytes(data)) if r[1] == 0x0C]
+    data[pos + 9 : pos + 13] = (2**31).to_bytes(4, "little")  # its name's length
+    path.write_bytes(bytes(data))
+    r = read_recording(path, images=False)
+    assert not r.complete and r.report.read_bytes == pos
+    assert r.report.error.startswith(f"corrupt record at byte {pos} (opcode 0xc): ")
