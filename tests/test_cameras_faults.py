@@ -287,3 +287,23 @@ def test_a_stalled_webcam_frees_the_device_for_the_reconnect(v4l2_world):
     while d.handles and time.monotonic() - t0 < 10.0:
         time.sleep(0.05)
     assert d.handles == 0
+
+
+def test_an_oak_lost_as_its_pipeline_starts_is_retried(oak_world, monkeypatch):
+    """The device is found but goes while its pipeline starts (XLink: not found): a device
+    fault of this camera (DeviceIOError naming the pipeline's start, kept as its last error),
+    retried within open_timeout_s; the next attempt's pipeline runs and frames come."""
+    dai = sys.modules["depthai"]
+    real, calls = dai.Pipeline.start, []
+
+    def start(self):
+        calls.append(1)
+        if len(calls) == 1:
+            raise dai.XLinkError("X_LINK_DEVICE_NOT_FOUND")
+        return real(self)
+
+    monkeypatch.setattr(dai.Pipeline, "start", start)
+    with open_camera(cfg("oak", open_timeout_s=10.0)) as cam:
+        assert len(read_frames(cam, 5, timeout_s=10.0)) == 5
+        assert len(calls) == 2 and cam.stats.open_attempts == 2 and oak_world.pipelines_started == 1
+        assert "pipeline did not start: X_LINK_DEVICE_NOT_FOUND" in cam.stats.last_error
