@@ -522,3 +522,70 @@ def test_a_take_plays_to_the_outputs_without_a_pose_file_and_one_is_asked_for_ot
     video.write_bytes(b"")
     assert cli.main(["replay", str(video)]) == 2
     assert "--out-poses POSES.npz: required" in capsys.readouterr().err
+
+
+def _npz(tmp_path, **arrays) -> Path:
+    src = tmp_path / "poses.npz"
+    np.savez(src, **arrays)
+    return src
+
+
+@pytest.mark.parametrize(
+    "extra, fps, says",
+    [
+        ({"timestamps_ns": np.arange(2) * DT_NS}, None, "timestamps_ns (2,): must be (3,)"),
+        (
+            {"timestamps_ns": np.array([0.0, np.nan, 2e7])},
+            None,
+            "timestamps_ns (3,): must be (3,), one finite time",
+        ),
+        ({"scale": np.ones(2)}, 30.0, "scale (2,): must be a number or (3,)"),
+        ({"betas_per_frame": np.zeros((2, 10))}, 30.0, "betas_per_frame (2, 10): must be (3, B)"),
+        (
+            {"betas": np.zeros(10), "betas_per_frame": np.zeros((3, 8))},
+            30.0,
+            "betas_per_frame (3, 8): must be (3, 10)",
+        ),
+        ({}, 0.0, "--fps 0.0: must be a positive number"),
+        ({}, float("nan"), "--fps nan: must be a positive number"),
+    ],
+)
+def test_npz_poses_refuses_a_bad_member_naming_the_file_key_and_shape(
+    tmp_path, body, extra, fps, says
+):
+    """npz_poses (every caller's path, not only the CLI's) names what is wrong and where."""
+    from mocapd.daemon.errors import MocapError
+    from mocapd.daemon.pose_npz import npz_poses
+
+    src = _npz(tmp_path, poses=np.zeros((3, 72)), trans=np.zeros((3, 3)), **extra)
+    with pytest.raises(MocapError) as e:
+        npz_poses(src, body, fps=fps)
+    assert says in str(e.value), e.value
+    assert not extra or str(src) in str(e.value), e.value
+
+
+def test_npz_poses_reads_poses_per_joint_no_trans_and_per_frame_betas(tmp_path, body, caplog):
+    """poses (T, 24, 3) are (T, 72); no `trans`: at the origin, logged; betas (T, B) are each
+    row's own; --fps over the file's own times is logged."""
+    from mocapd.daemon.pose_npz import npz_poses
+
+    flat = np.zeros((3, 72))
+    flat[:, 18 * 3 + 2] = [0.1, 0.2, 0.3]
+    betas = np.outer([0.1, 0.2, 0.3], np.ones(body.n_betas))
+    ref = npz_poses(
+        _npz(tmp_path, poses=flat, trans=np.zeros((3, 3)), betas=betas, mocap_framerate=20), body
+    )
+    caplog.clear()
+    caplog.set_level("INFO", logger="mocapd.replay")
+    pf = npz_poses(
+        _npz(tmp_path, poses=flat.reshape(3, 24, 3), betas=betas, mocap_framerate=20), body, fps=10
+    )
+    assert "no `trans`: the body stays at the origin" in caplog.text
+    assert "--fps 10" in caplog.text and "mocap_framerate not used" in caplog.text
+    assert len(pf.poses) == 3 and pf.not_finite == 0 and pf.layout == "SMPL"
+    assert [p.timestamp_ns for p in pf.poses] == [0, 100_000_000, 200_000_000]
+    for p, q, b in zip(pf.poses, ref.poses, betas, strict=True):
+        np.testing.assert_array_equal(p.pose_aa, q.pose_aa)
+        np.testing.assert_array_equal(p.trans_m, np.zeros(3))
+        np.testing.assert_array_equal(p.betas, b)
+        np.testing.assert_allclose(p.joints_m, q.joints_m)
