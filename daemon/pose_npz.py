@@ -15,7 +15,8 @@ key                       read as
 ``trans``                 (T, 3) metres; without it the body stays at the origin (logged)
 ``scale``                 (T,) or a number, > 0 (mocapd's global scale); default 1
 ``betas``                 (B',) or (T, B'); ``betas_per_frame`` (T, B') is preferred where
-                          its row is finite (mocapd's amass output: each row's own)
+                          its row is finite (mocapd's amass output: each row's own); without
+                          ``betas``, a row of it that is not finite is left out
 ``timestamps_ns``         (T,) frame times, in order; else ``mocap_framerate`` (frame k
                           at k / rate; AMASS's SMPL-X files: ``mocap_frame_rate``); else
                           ``--fps`` is needed. ``--fps`` given: frame k
@@ -268,10 +269,11 @@ def _betas(d: dict, T: int, B: int, layout: str, smpl_body: bool, path: Path) ->
         if bp.ndim != 2 or bp.shape[0] != T or (rows is not None and bp.shape[1] != rows.shape[1]):
             want = f"({T}, {rows.shape[1]})" if rows is not None else f"({T}, B)"
             raise MocapError(f"{path}: betas_per_frame {bp.shape}: must be {want}, one row per frame of poses")
-        if rows is None:
-            rows = np.zeros_like(bp)
-        ok = np.isfinite(bp).all(axis=1)
-        rows[ok] = bp[ok]
+        if rows is None:  # (nothing to fall back on: a row that is not finite is left out)
+            rows = bp.copy()
+        else:
+            ok = np.isfinite(bp).all(axis=1)
+            rows[ok] = bp[ok]
     if rows is None:
         return np.zeros((T, B))
     Bf = rows.shape[1]

@@ -589,3 +589,25 @@ def test_npz_poses_reads_poses_per_joint_no_trans_and_per_frame_betas(tmp_path, 
         np.testing.assert_array_equal(p.trans_m, np.zeros(3))
         np.testing.assert_array_equal(p.betas, b)
         np.testing.assert_allclose(p.joints_m, q.joints_m)
+
+
+def test_a_row_without_finite_betas_per_frame_and_no_betas_is_left_out(tmp_path, body):
+    """betas_per_frame's NaN row falls back to `betas`; a file with no `betas` has nothing to
+    fall back on: the row is left out and counted (as any non-finite row), not given the
+    mean shape in silence."""
+    from mocapd.daemon.pose_npz import npz_poses
+
+    bp = np.full((4, body.n_betas), 0.3)
+    bp[2] = np.nan
+    arrays = {
+        "poses": np.zeros((4, 72)),
+        "trans": np.zeros((4, 3)),
+        "betas_per_frame": bp,
+        "mocap_framerate": 20,
+    }
+    pf = npz_poses(_npz(tmp_path, **arrays), body)
+    assert [p.seq for p in pf.poses] == [1, 2, 4] and pf.not_finite == 1
+    assert all((p.betas == 0.3).all() for p in pf.poses)
+    pf = npz_poses(_npz(tmp_path, **arrays, betas=np.full(body.n_betas, -0.2)), body)
+    assert [p.seq for p in pf.poses] == [1, 2, 3, 4] and pf.not_finite == 0
+    np.testing.assert_array_equal(pf.poses[2].betas, np.full(body.n_betas, -0.2))
