@@ -711,3 +711,62 @@ def test_a_keypoint_regressor_row_that_is_no_average_is_named(tmp_path, toy_npz_
     with pytest.raises(ModelError, match=r"kreg\.npz: .*kp_regressor rows must sum to 1 .*keypoint "
                                          rf"{HALPE_INDEX['l_big_toe']} 'l_big_toe' sums to 0"):
         load_body_model(path)
+
+
+@pytest.mark.parametrize(
+    "drop, missing",
+    [
+        (("kintree_table",), "['kintree_table']"),
+        (("f",), "['f']"),
+        (("v_template", "weights"), "['v_template', 'weights']"),
+    ],
+)
+def test_an_smpl_npz_without_a_key_it_needs_names_the_keys(tmp_path, smpl_arrays, drop, missing):
+    """An SMPL npz (it has kintree_table or f) lacking arrays it needs: a ModelError naming the
+    file and every key missing, not a KeyError from wherever the first one was read."""
+    path = tmp_path / "SMPL_PART.npz"
+    np.savez(path, **{k: v for k, v in smpl_arrays.items() if k not in drop})
+    with pytest.raises(ModelError) as e:
+        load_body_model(path)
+    assert "SMPL_PART.npz" in str(e.value) and f"missing keys {missing}" in str(e.value), e.value
+
+
+@pytest.mark.parametrize(
+    "key, bad, want",
+    [
+        ("v_template", lambda a: a[:, :2], r"v_template must be \(V, 3\), got \(6890, 2\)"),
+        ("shapedirs", lambda a: a.reshape(-1), r"shapedirs must be \(V, 3, B\), got \(206700,\)"),
+    ],
+)
+def test_an_smpl_npz_array_of_the_wrong_rank_is_named(tmp_path, smpl_arrays, key, bad, want):
+    path = tmp_path / "SMPL_RANK.npz"
+    np.savez(path, **{**_without_posedirs(smpl_arrays), key: bad(smpl_arrays[key])})
+    with pytest.raises(ModelError, match=r"SMPL_RANK\.npz: .*" + want):
+        load_body_model(path)
+
+
+def test_a_pkl_of_something_other_than_a_dict_is_named(tmp_path):
+    path = tmp_path / "list.pkl"
+    with open(path, "wb") as f:
+        pickle.dump([np.zeros(3)], f, protocol=2)
+    with pytest.raises(ModelError, match=r"list\.pkl: expected a dict of SMPL arrays, got list"):
+        load_body_model(path)
+
+
+def test_a_pkl_with_a_coo_j_regressor_loads_as_the_dense_one(tmp_path, smpl_arrays):
+    """A pkl's J_regressor as scipy.sparse COO (not only csc/csr) is read as its dense array."""
+    d = _without_posedirs(smpl_arrays)
+    ref = tmp_path / "csc.pkl"
+    _write_pkl(ref, d)
+    pkg, mod = _fake_chumpy()
+    with _modules({"chumpy": pkg, "chumpy.ch": mod}):
+        arrays = dict(d)
+        for k in ("v_template", "shapedirs", "weights"):
+            arrays[k] = mod.Ch(arrays[k])
+        arrays["J_regressor"] = sp.coo_matrix(d["J_regressor"])
+        path = tmp_path / "coo.pkl"
+        with open(path, "wb") as f:
+            pickle.dump(arrays, f, protocol=2)
+    a, b = load_body_model(path), load_body_model(ref)
+    np.testing.assert_array_equal(a.J_regressor, b.J_regressor)
+    np.testing.assert_array_equal(a.J_regressor, d["J_regressor"])
