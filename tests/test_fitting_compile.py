@@ -287,3 +287,34 @@ def test_normal_eq_numpy_matches_kernel(has3, hess, nb):
     np.testing.assert_allclose(g2, g1, rtol=1e-10, atol=1e-8)
     assert H2.shape == H1.shape
     np.testing.assert_allclose(H2, H1, rtol=1e-10, atol=1e-8)
+
+
+@pytest.mark.parametrize("solver", ["lm", "adam"])
+def test_the_reinit_check_s_loss_is_the_same_on_the_numpy_path(toy, monkeypatch, solver):
+    """A warm start far off is tried again from KAMA, the two kept by their loss on the frame
+    (``_loss``). On the numpy path (the kernels still compiling) that loss is the reference
+    ``evaluate``'s, not the solver kernel's: the same number, so the same fit is kept."""
+    from mocapd.fitting.refine import FitState, FrameData
+
+    cfg = FittingConfig(iters=5, solver=solver)
+    frames = _frames(toy, 2, seed=3)
+    ref = StreamingFitter(toy, cfg)
+    gate = _held(monkeypatch)
+    f = StreamingFitter(toy, cfg, compile="background")
+    try:
+        for k in frames:
+            ref.fit(k)
+            f.fit(k)
+        assert f.path == "numpy" and ref.path == "compiled"
+        k = frames[-1]
+        sp = (ref._betas, ref._shape_prec)
+        fd = FrameData(k.xyz_m, k.conf, [], theta_prev=ref._prev.theta, shape_prior=sp)
+        good = ref._prev
+        off = FitState(good.theta + 0.3, good.betas + 0.1, good.scale * 1.1, good.trans + 0.2)
+        got = [f._loss(s, fd) for s in (good, off)]
+        want = [ref._loss(s, fd) for s in (good, off)]
+        np.testing.assert_allclose(got, want, rtol=1e-9)
+        assert got[0] < got[1]
+    finally:
+        gate.set()
+    assert f.wait_compiled(60)
