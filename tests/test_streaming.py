@@ -629,3 +629,23 @@ def test_the_temporal_term_fades_where_the_body_explains_the_keypoints(toy):
     poses_full, _, _ = _fit_motion(toy, full, 0.02)
     assert (share == 1.0).all(), share
     np.testing.assert_array_equal(poses, poses_full)
+
+
+def test_a_refinement_that_diverges_falls_back_to_kamas_fit(toy, monkeypatch, caplog):
+    """A solve that comes back non-finite: the frame is KAMA's fit (logged), finite and
+    tracking; neither NaN nor the diverged state reaches the pose or the next frame's start."""
+    th, trans = _motion(3, seed=4)
+    f = StreamingFitter(toy, FittingConfig(iters=5))
+    f.fit(_kp(toy, th[0], trans[0], 0))
+    kp = _kp(toy, th[1], trans[1], 1)
+    want = f._kama(kp.xyz_m, kp.conf, {})
+
+    def diverged(init, fd):
+        return FitState(np.full((24, 3), np.nan), init.betas, init.scale, init.trans), None
+
+    monkeypatch.setattr(f, "_solve", diverged)
+    p = f.fit(kp)
+    assert "refinement diverged (non-finite); using KAMA's solution" in caplog.text
+    assert p.tracking == "tracking" and p.is_finite() and np.isfinite(p.keypoints_m).all()
+    np.testing.assert_allclose(p.pose_aa, want.theta, atol=1e-12)
+    assert np.isfinite(f._prev.theta).all()
