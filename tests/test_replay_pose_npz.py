@@ -611,3 +611,19 @@ def test_a_row_without_finite_betas_per_frame_and_no_betas_is_left_out(tmp_path,
     pf = npz_poses(_npz(tmp_path, **arrays, betas=np.full(body.n_betas, -0.2)), body)
     assert [p.seq for p in pf.poses] == [1, 2, 3, 4] and pf.not_finite == 0
     np.testing.assert_array_equal(pf.poses[2].betas, np.full(body.n_betas, -0.2))
+
+
+def test_an_npz_with_no_finite_row_is_refused_and_max_frames_cuts_a_file(tmp_path, body):
+    """Every row not finite: a MocapError naming the file and how many rows, nothing played;
+    ``max_frames`` plays the first rows of an npz."""
+    from mocapd.daemon.errors import MocapError
+    from mocapd.daemon.replay_poses import run_pose_replay
+
+    cfg = load_config(_config(tmp_path, ""))
+    poses = np.zeros((4, 72))
+    src = _npz(tmp_path, poses=np.full((4, 72), np.nan), trans=np.zeros((4, 3)), mocap_framerate=20)
+    with pytest.raises(MocapError, match=r"poses\.npz: none of its 4 row\(s\) of poses is finite"):
+        run_pose_replay(cfg, src, None)
+    src = _npz(tmp_path, poses=poses, trans=np.zeros((4, 3)), mocap_framerate=20)
+    run = run_pose_replay(cfg, src, None, max_frames=2)
+    assert [r.pose.seq for r in run.results] == [1, 2]
