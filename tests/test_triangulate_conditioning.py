@@ -218,3 +218,34 @@ def test_no_view_used_lies_beyond_the_threshold_of_the_point_returned():
             m = used[c]
             e = np.linalg.norm(cam.project(xyz[m]) - uv[c, m], axis=1)
             assert e.max() < thr, (n_cams, c, e.max())
+
+
+def test_equal_parallax_limits_are_a_step_not_a_ramp():
+    """min_parallax_deg == full_parallax_deg > 0: a point whose rays meet under it is dropped,
+    one over it keeps its views' confidence whole (no ramp between)."""
+    narrow, wide = pair_rig(0.15), pair_rig(1.0)  # ~2.5 and ~16 degrees at 3.5 m
+    assert ray_angle_deg(narrow, TARGET) < 5.0 < ray_angle_deg(wide, TARGET) < 20.0
+    kw = dict(full_parallax_deg=5.0, min_parallax_deg=5.0)
+    xyz, c, used = triangulate(narrow, _project(narrow, TARGET), np.full((2, 1), 0.9), **kw)
+    assert np.isnan(xyz).all() and c[0] == 0.0 and not used.any()
+    xyz, c, used = triangulate(wide, _project(wide, TARGET), np.full((2, 1), 0.9), **kw)
+    np.testing.assert_allclose(xyz[0], TARGET, atol=1e-6)
+    assert c[0] == pytest.approx(0.9) and used.all()
+
+
+def test_one_camera_or_one_view_per_point_triangulates_nothing():
+    """One camera (a rig whose other cameras are gone), or every point seen in one view only:
+    NaN points with confidence 0 and no view used, not a depth made up from one ray. A single
+    point may be given as (C, 2)."""
+    cams = pair_rig(1.0)
+    uv = _project(cams, TARGET)  # (2, 1, 2)
+    xyz, c, used = triangulate(cams[:1], uv[:1, 0])
+    assert xyz.shape == (1, 3) and np.isnan(xyz).all() and c.tolist() == [0.0] and not used.any()
+    X = np.array([TARGET, TARGET + [0.2, 0.0, 0.0]])
+    uv2 = _project(cams, X)
+    uv2[0, 1] = np.nan
+    uv2[1, 0] = np.nan
+    xyz, c, used = triangulate(cams, uv2)
+    assert np.isnan(xyz).all() and (c == 0).all() and not used.any()
+    xyz, c, used = triangulate(cams, uv[:, 0])  # (C, 2): one point
+    np.testing.assert_allclose(xyz, [TARGET], atol=1e-6)
