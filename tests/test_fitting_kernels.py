@@ -245,3 +245,33 @@ def test_read_only_and_strided_inputs_compile_nothing_new(body):
     k.kin.forward(th, jac=True, jac_beta=True)
     ref.prior.limit_terms(th_ro)
     assert [len(f.signatures) for f in kernels] == n0
+
+
+def test_limit_terms_of_a_pure_twist_past_its_limit_match_numpy_and_the_cost():
+    """A joint twisted past its limit with no swing at all (the swing's m = 0 branch): the
+        kernel and its numpy twin agree, and g is half the cost's gradient (the J^T r convention;
+    central differences).
+        Nothing past a limit: no limit Hessian (None) on both."""
+    pr = PosePrior()
+    assert (
+        pr.limit_terms(np.zeros((24, 3)))[2] is None
+        and pr.limit_terms_numpy(np.zeros((24, 3)))[2] is None
+    )
+    for i in (0, 5, 15):
+        th = np.zeros((24, 3))
+        th[i + 1, pr._perm_rows[i, 0]] = pr._hi_t[i] + 0.3
+        c, g, H = pr.limit_terms(th)
+        assert pr.last_active[i] and pr.last_active.sum() == 1
+        c0, g0, H0 = pr.limit_terms_numpy(th)
+        np.testing.assert_allclose(c, c0, rtol=1e-12)
+        np.testing.assert_allclose(g, g0, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(H, H0, rtol=1e-9, atol=1e-12)
+        eps, fd = 1e-6, np.zeros(3)
+        for a in range(3):
+            d = np.zeros((24, 3))
+            d[i + 1, a] = eps
+            fd[a] = (
+                pr.limit_terms_numpy(th + d, jac=False)[0]
+                - pr.limit_terms_numpy(th - d, jac=False)[0]
+            ) / (2 * eps)
+        np.testing.assert_allclose(2 * g0[i + 1], fd, rtol=1e-5, atol=1e-7)
