@@ -478,8 +478,8 @@ class StreamingFitter:
         body cannot explain: the keypoints' noise and the model's mismatch to the person. Where
         it is a few mm there is little noise for the term to hold back, only the lag it costs on
         a moving body (an adaptive filter's gain follows its measurement noise so). Real footage
-        never gets there (the Pose2Sim demo's four views triangulated: 12.5 mm in its cleanest
-        30 frames, 17.5 median), so it changes nothing on it; on bench/fitting.py's motions it
+        never gets there (the Pose2Sim demo's four views triangulated: 14.4 mm in its cleanest
+        30 frames, 17.7 median), so it changes nothing on it; on bench/fitting.py's motions it
         removes most of the lag on exact keypoints (KP 2.50 -> 1.95 mm) and some at 3 mm of noise,
         and nothing from 10 mm on (docs/fitting.md, "The temporal term's share")."""
         return self._next_share

@@ -616,7 +616,7 @@ def test_the_temporal_term_fades_where_the_body_explains_the_keypoints(toy):
     back, only its lag behind a moving body: its weight falls as (residual /
     ``temporal_full_residual_mm``)^2. Exact keypoints of a motion: the share falls once five
     frames are fitted and the fit follows closer than at the full weight. With 20 mm of noise
-    (real footage fits to 12 mm or more) the share stays 1: the same poses, bit for bit."""
+    (the Pose2Sim demo fits to 14 mm or more) the share stays 1: the same poses, bit for bit."""
     cfg = FittingConfig(iters=5, solver="lm", fit_shape=False)
     assert cfg.temporal_full_residual_mm == 5.0
     full = cfg.model_copy(update={"temporal_full_residual_mm": 0.0})
