@@ -198,11 +198,19 @@ def _rows(d: dict, key: str, T: int, width: int, path: Path, default=None) -> np
     return a
 
 
+#: a frame rate (``--fps``, ``mocap_framerate``) within these, Hz: past them frame k's time in
+#: whole nanoseconds is no longer k / rate (1e300: every frame at 0; 1e-300: past int64's range)
+MIN_RATE_HZ, MAX_RATE_HZ = 0.01, 1e5
+#: a ``timestamps_ns`` value at most this far from 0 (int64 nanoseconds, ~146 years)
+MAX_ABS_NS = 2**62
+
+
 def _times(d: dict, T: int, path: Path, fps: float | None) -> tuple[np.ndarray, str, float | None]:
     """-> (timestamps_ns (T,) int64, where they came from, the rate when uniform)."""
     if fps is not None:
-        if not (np.isfinite(fps) and fps > 0):
-            raise MocapError(f"--fps {fps}: must be a positive number of frames per second")
+        if not (np.isfinite(fps) and MIN_RATE_HZ <= fps <= MAX_RATE_HZ):
+            raise MocapError(f"--fps {fps}: must be a number of frames per second from {MIN_RATE_HZ:g} to "
+                             f"{MAX_RATE_HZ:g}")
         given = [k for k in ("timestamps_ns", "mocap_framerate") if k in d]
         if given:
             log.info("%s: --fps %g: frame k at k / %g s (the file's %s not used)", path, fps, fps, " and ".join(given))
@@ -212,6 +220,9 @@ def _times(d: dict, T: int, path: Path, fps: float | None) -> tuple[np.ndarray, 
         ts = _numbers(raw, "timestamps_ns", path)
         if ts.shape != (T,) or not np.isfinite(ts).all():
             raise MocapError(f"{path}: timestamps_ns {ts.shape}: must be ({T},), one finite time per frame of poses")
+        if (far := np.flatnonzero(np.abs(ts) > MAX_ABS_NS)).size:
+            raise MocapError(f"{path}: timestamps_ns at frame {int(far[0])} is {ts[far[0]]:g} ns: past int64 "
+                             f"nanoseconds (at most {MAX_ABS_NS:.3g} from 0)")
         t = raw.astype(np.int64) if raw.dtype.kind in "iu" else np.round(ts).astype(np.int64)
         if (back := np.flatnonzero(np.diff(t) < 0)).size:
             i = int(back[0]) + 1
@@ -222,9 +233,9 @@ def _times(d: dict, T: int, path: Path, fps: float | None) -> tuple[np.ndarray, 
         if key not in d:
             continue
         r = _numbers(_member(d, key, path), key, path)
-        if r.size != 1 or not np.isfinite(r).all() or float(r.ravel()[0]) <= 0:
-            raise MocapError(f"{path}: {key} {r.ravel()[:3].tolist()}: must be one positive number "
-                             "(frames per second)")
+        if r.size != 1 or not np.isfinite(r).all() or not MIN_RATE_HZ <= float(r.ravel()[0]) <= MAX_RATE_HZ:
+            raise MocapError(f"{path}: {key} {r.ravel()[:3].tolist()}: must be one number of frames per second "
+                             f"from {MIN_RATE_HZ:g} to {MAX_RATE_HZ:g}")
         rate = float(r.ravel()[0])
         return np.round(np.arange(T) * (1e9 / rate)).astype(np.int64), f"{rate:g} fps from {key}", rate
     raise MocapError(f"{path}: no frame times: neither `timestamps_ns` nor `mocap_framerate` (a `mocapd fit` "

@@ -546,8 +546,16 @@ def _npz(tmp_path, **arrays) -> Path:
             30.0,
             "betas_per_frame (3, 8): must be (3, 10)",
         ),
-        ({}, 0.0, "--fps 0.0: must be a positive number"),
-        ({}, float("nan"), "--fps nan: must be a positive number"),
+        ({}, 0.0, "--fps 0.0: must be a number of frames per second from 0.01 to 100000"),
+        ({}, float("nan"), "--fps nan: must be a number of frames per second"),
+        ({}, 1e300, "--fps 1e+300: must be a number of frames per second"),  # (every frame at 0 ns)
+        ({"mocap_framerate": np.array(1e300)}, None, "mocap_framerate [1e+300]: must be one number of frames"),
+        ({"mocap_framerate": np.array(1e-300)}, None, "mocap_framerate [1e-300]: must be one number of frames"),
+        (
+            {"timestamps_ns": np.array([0.0, 1e7, 1e300])},
+            None,
+            "timestamps_ns at frame 2 is 1e+300 ns: past int64",
+        ),
     ],
 )
 def test_npz_poses_refuses_a_bad_member_naming_the_file_key_and_shape(
