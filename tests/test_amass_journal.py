@@ -158,6 +158,27 @@ def test_recover_says_frames_poses_and_gap_slots_as_a_closing_take_does(tmp_path
     assert f": {n} frames at 100 fps (9 poses; {filled} gap slot(s) interpolated)" in msg, msg
 
 
+def test_a_damaged_record_that_is_not_finite_is_left_out_of_the_recovered_take(tmp_path, caplog):
+    """The writer skips a pose that is not finite, so a NaN in a journal record is damage: the
+    recovered npz leaves it out (its slot interpolated between its neighbours) and says so,
+    where it had carried the NaN into the take."""
+    w = AmassWriter(tmp_path / "n.npz", fps=100)
+    for p in _poses(10):
+        w.write(p)
+    w.flush()
+    w._release()  # the process dies: its descriptor (and lock) go
+    j = journal_of(tmp_path / "n.npz")
+    head, rec = read_journal(j)
+    off = j.stat().st_size - len(rec) * rec.dtype.itemsize + 4 * rec.dtype.itemsize + 8  # record 4's poses[0]
+    with open(j, "r+b") as f:
+        f.seek(off)
+        f.write(np.array([np.nan]).tobytes())
+    with caplog.at_level("WARNING", logger="mocapd"):
+        z = np.load(recover(j)[0])
+    assert np.isfinite(z["poses"]).all() and len(z["poses"]) == 10 and z["filled"].tolist() == [False] * 4 + [True] + [False] * 5
+    assert "1 damaged record(s) left out (not finite; the first is record 4)" in caplog.text
+
+
 def test_a_live_take_is_not_touched(tmp_path):
     """A second sink on the same path (a SIGHUP reload builds the new pipeline while the
     old one still writes) leaves the live journal alone and takes the next name."""

@@ -176,7 +176,16 @@ def read_journal(journal: Path) -> tuple[dict | None, np.ndarray | None]:
         raise RecordingError(f"{journal}: not an mocapd AMASS journal ({e})") from e
     dt = _record_dtype(nb)
     n = len(body) // dt.itemsize
-    return head, np.frombuffer(body[: n * dt.itemsize], dtype=dt)
+    rec = np.frombuffer(body[: n * dt.itemsize], dtype=dt)
+    # the writer skips a pose that is not finite: such a record is damage (left out, said)
+    ok = (np.isfinite(rec["poses"]).all(1) & np.isfinite(rec["trans"]).all(1) & np.isfinite(rec["scale"])
+          & (rec["scale"] > 0) & np.isfinite(rec["betas"]).all(1))  # fmt: skip
+    if not ok.all():
+        bad = np.flatnonzero(~ok)
+        log.warning("%s: %d damaged record(s) left out (not finite; the first is record %d)", journal, bad.size,
+                    int(bad[0]))  # fmt: skip
+        rec = rec[ok]
+    return head, rec
 
 
 def _lock_same_file(fd: int, path: Path, block: bool) -> bool:
