@@ -630,7 +630,7 @@ def test_an_npz_with_no_finite_row_is_refused_and_max_frames_cuts_a_file(tmp_pat
     cfg = load_config(_config(tmp_path, ""))
     poses = np.zeros((4, 72))
     src = _npz(tmp_path, poses=np.full((4, 72), np.nan), trans=np.zeros((4, 3)), mocap_framerate=20)
-    with pytest.raises(MocapError, match=r"poses\.npz: none of its 4 row\(s\) of poses is finite"):
+    with pytest.raises(MocapError, match=r"poses\.npz: none of its 4 row\(s\) of poses can be played \(poses not finite: 4\)"):
         run_pose_replay(cfg, src, None)
     src = _npz(tmp_path, poses=poses, trans=np.zeros((4, 3)), mocap_framerate=20)
     run = run_pose_replay(cfg, src, None, max_frames=2)
