@@ -1943,3 +1943,75 @@ def test_a_stage_fault_that_repeats_is_logged_in_full_a_few_times_then_every_hun
     assert [r.exc_info is not None for r in bug] == [True, True, True, False, False]
     assert [r.getMessage() for r in bug[3:]] == [f"test stage bug: {n} failures so far, latest: division by zero"
                                                  for n in (100, 200)]  # fmt: skip
+
+
+class _ListRecorder:
+    """A recorder that keeps what it is given (``write_*``) and writes ``content`` to its file
+    (None: makes no file); its close raises ``close_error``."""
+
+    def __init__(self, path, cfg, content: bytes | None = b"", close_error: Exception | None = None, **kw):
+        self.path, self.close_error, self.closed = Path(path), close_error, False
+        self.written: dict[str, int] = {}
+        if content is not None:
+            self.path.write_bytes(content)
+
+    def __getattr__(self, name):
+        if not name.startswith("write_"):
+            raise AttributeError(name)
+        return lambda *a: self.written.__setitem__(name, self.written.get(name, 0) + 1)
+
+    def close(self):
+        self.closed = True
+        if self.close_error is not None:
+            raise self.close_error
+
+
+def _recorded_run(tmp_path, caplog, queue: bool = False, rec_dir: str = "rec", **rec_kw):
+    """A lossless replay of 10 frames recorded into ``rec_dir`` by a _ListRecorder (``rec_kw``);
+    -> (what stop returned, the recorder, the sink)."""
+    made = []
+
+    def recorder(path, cfg, **kw):
+        made.append(_ListRecorder(path, cfg, **rec_kw, **kw))
+        return made[-1]
+
+    sink = FakeSink(queue_len=100)
+    cfg = config(tmp=tmp_path, recording={"enabled": True, "dir": str(tmp_path / rec_dir), "queue_refine": queue},
+                 refine={"queue_dir": str(tmp_path / "queue")})
+    pipe = Pipeline(cfg, make_components(FakeRig(fps=60, n_frames=10, file_time=True), [sink], recorder=recorder),
+                    lossless=True)
+    pipe.start()
+    try:
+        assert pipe.wait_done(10)
+    finally:
+        with caplog.at_level("INFO", logger="mocapd.daemon.pipeline"):
+            ok = pipe.stop(3)
+    assert not pipe._dispatch._t.is_alive()
+    return ok, made[0], sink
+
+
+def test_a_recording_whose_close_fails_makes_stop_say_so_and_the_outputs_still_stop(tmp_path, caplog):
+    """The recorder's close raising (the disk gone as the file is finished): stop returns False
+    (the daemon's exit says the shutdown was not clean) instead of raising or saying all is
+    well, the error is logged, and the sinks were still brought to their safe state."""
+    ok, rec, sink = _recorded_run(tmp_path, caplog, close_error=OSError(5, "Input/output error"))
+    assert ok is False and rec.closed
+    assert "recording: close failed: [Errno 5] Input/output error" in caplog.text
+    assert sink.safe_state and sink.submitted == 10 and rec.written["write_pose"] == 10
+
+
+def test_a_recording_the_refine_queue_refuses_is_kept_and_the_stop_is_clean(tmp_path, caplog):
+    """queue_refine with a finished recording the queue refuses (not an MCAP: the queue checks
+    the file's first bytes): the error names the file, the recording stays where it is, and the
+    stop is still clean; a recording that left no file (nothing to queue) is no error at all."""
+    rq = pytest.importorskip("mocapd.daemon.refine_queue")
+    ok, rec, sink = _recorded_run(tmp_path, caplog, queue=True, content=b"not a recording")
+    assert ok is True and sink.safe_state and rec.path.read_bytes() == b"not a recording"
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and errors[0].startswith(f"could not queue {rec.path} for refinement: "), errors
+    assert rq.RefineQueue(tmp_path / "queue").jobs("pending") == []
+
+    caplog.clear()
+    ok, rec, _ = _recorded_run(tmp_path, caplog, queue=True, rec_dir="rec2", content=None)
+    assert ok is True and not rec.path.exists()
+    assert not [r for r in caplog.records if r.levelname == "ERROR" or "refine" in r.getMessage()]
