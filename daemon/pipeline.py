@@ -1369,6 +1369,10 @@ class Pipeline:
             d = self.cfg.resolve_path(self.cfg.recording.dir)
             d.mkdir(parents=True, exist_ok=True)
             path = d / time.strftime("mocapd-%Y%m%d-%H%M%S.mcap")
+            # a take begun in the same second (a reload just after the start) is not overwritten
+            stem, n = path.stem, 1
+            while path.exists():
+                path, n = d / f"{stem}-{n}.mcap", n + 1
         path.parent.mkdir(parents=True, exist_ok=True)
         # a replay's frames carry the file's own time, from the rig's time 0: that is the
         # recording's start (the first message written was another camera's later frame as

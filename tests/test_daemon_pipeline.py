@@ -2015,3 +2015,18 @@ def test_a_recording_the_refine_queue_refuses_is_kept_and_the_stop_is_clean(tmp_
     ok, rec, _ = _recorded_run(tmp_path, caplog, queue=True, rec_dir="rec2", content=None)
     assert ok is True and not rec.path.exists()
     assert not [r for r in caplog.records if r.levelname == "ERROR" or "refine" in r.getMessage()]
+
+
+def test_a_second_recording_begun_in_the_same_second_does_not_overwrite_the_first(tmp_path, caplog, monkeypatch):
+    """The daemon names its take by the second it began (mocapd-YYYYmmdd-HHMMSS.mcap): a reload
+    within the same second as the start (or the reload before) opened the finished take's name
+    again and truncated it, the first take lost (and one queued for refinement replaced under
+    its job). The second take gets a name of its own beside it."""
+    real = time.strftime
+    monkeypatch.setattr(time, "strftime", lambda fmt, *a: "mocapd-20250101-120000.mcap"
+                        if fmt == "mocapd-%Y%m%d-%H%M%S.mcap" else real(fmt, *a))
+    _, first, _ = _recorded_run(tmp_path, caplog, content=b"first take")
+    _, second, _ = _recorded_run(tmp_path, caplog, content=b"second take")
+    assert first.path.name == "mocapd-20250101-120000.mcap" and first.path.read_bytes() == b"first take"
+    assert second.path != first.path and second.path.parent == first.path.parent
+    assert second.path.suffix == ".mcap" and second.path.read_bytes() == b"second take"
