@@ -2030,3 +2030,59 @@ def test_a_second_recording_begun_in_the_same_second_does_not_overwrite_the_firs
     assert first.path.name == "mocapd-20250101-120000.mcap" and first.path.read_bytes() == b"first take"
     assert second.path != first.path and second.path.parent == first.path.parent
     assert second.path.suffix == ".mcap" and second.path.read_bytes() == b"second take"
+
+
+def test_a_driver_whose_open_close_and_period_raise_is_retried_and_its_camera_runs(caplog):
+    """A driver with bugs of its own: open raising something other than a DeviceError (twice),
+    close raising every time (after the failed opens, and when the source is closed for a
+    reconnect after a read fault), its frame_period_s raising. Each is reported and the camera
+    retried: it comes up, reconnects after the read fault and its frames come through; the
+    fault reported for the failed opens is the open's, not the close's that followed it; the
+    frame period is measured from the stamps instead."""
+    from mocapd.daemon.errors import DeviceIOError
+    from mocapd.daemon.pipeline import _errors
+
+    _errors.pop("camera cam0 open", None)  # (the counts are the process's)
+    rig = FakeRig(fps=100)
+    sink = FakeSink(queue_len=1000)
+    comp = make_components(rig, [sink])
+    opened, attempts = rig.open_camera, []
+
+    def open_camera(cfg, model=None):
+        cam = opened(cfg, model)
+        open_, read = cam.open, cam.read
+
+        def buggy_open():
+            attempts.append(1)
+            if len(attempts) <= 2:
+                raise RuntimeError("driver bug in open")
+            return open_()
+
+        def read_fault_once(timeout):
+            if rig.opens[cam.name] == 1 and cam.seq >= 5:
+                raise DeviceIOError("cam0: read failed")
+            return read(timeout)
+
+        def bad_close():
+            raise OSError(9, "Bad file descriptor")
+
+        def bad_period():
+            raise ValueError("no rate known")
+
+        cam.open, cam.read, cam.close, cam.frame_period_s = buggy_open, read_fault_once, bad_close, bad_period
+        return cam
+
+    comp.open_camera = open_camera
+    pipe = Pipeline(config(1), comp)
+    with caplog.at_level("WARNING", logger="mocapd.daemon.pipeline"):
+        pipe.start()
+        try:
+            assert wait_until(lambda: rig.opens["cam0"] == 2 and len(sink.received) > 10, 10)
+            st = pipe.stats()["cameras"]["cam0"]
+            period = pipe.frame_period_s()
+        finally:
+            assert pipe.stop(3)
+    assert st["reconnects"] == 1 and st["failures"] == 3 and st["up"], st
+    assert period == pytest.approx(0.01, rel=0.01)
+    opens = [r.getMessage() for r in caplog.records if r.getMessage().startswith("camera cam0 open")]
+    assert opens == ["camera cam0 open failed: driver bug in open"] * 2, opens
