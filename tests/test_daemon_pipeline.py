@@ -2086,3 +2086,51 @@ def test_a_driver_whose_open_close_and_period_raise_is_retried_and_its_camera_ru
     assert period == pytest.approx(0.01, rel=0.01)
     opens = [r.getMessage() for r in caplog.records if r.getMessage().startswith("camera cam0 open")]
     assert opens == ["camera cam0 open failed: driver bug in open"] * 2, opens
+
+
+def test_a_cut_check_that_raises_costs_no_frame(monkeypatch):
+    """The cut check (filter.cut_min_similarity) raising on a picture it cannot take, both the
+    check against the camera's last picture and the one against the picture before its last
+    cut: each frame is perceived, fused and fitted as it is (no cut counted), none lost."""
+    import mocapd.daemon.pipeline as pl
+
+    class Broken:
+        similarity, has_home, calls = 0.0, True, 0
+
+        def __init__(self, min_similarity):
+            pass
+
+        def keep_home(self, on=True):
+            pass
+
+        def reset(self):
+            pass
+
+        def __call__(self, image):
+            Broken.calls += 1
+            raise ValueError("picture of no size")
+
+        def home_similarity(self, boxes):
+            Broken.calls += 1
+            raise ValueError("home picture of another size")
+
+    monkeypatch.setattr(pl, "CutDetector", Broken)
+    pipe, out = _replay(make_components(FakeRig(fps=60, n_frames=20, file_time=True), [FakeSink(queue_len=100)]),
+                        10, config(1, filter={"cut_min_similarity": 0.8}))
+    assert len(out) == 20 and all(r.pose is not None for r in out) and Broken.calls == 40
+    assert pipe.stats()["cameras"]["cam0"]["cuts"] == 0
+
+
+def test_a_triangulation_that_raises_costs_its_frame_sets_only():
+    """The triangulation raising on a set (a degenerate rig, a library's refusal): that set
+    has its result without 3D keypoints or a pose, the fusion thread goes on and every other
+    set is triangulated and fitted; the failed sets' fusion time is measured as any other's
+    (their trace and the fusion stage's timing go on: the fault is caught in the fusion step)."""
+    rig = FakeRig(fps=60, n_frames=30, file_time=True)
+    comp = _two_calibrated(rig)
+    comp.triangulate, calls = _every_third_raises(comp.triangulate, np.linalg.LinAlgError("singular matrix"))
+    pipe, out = _replay(comp, 10)
+    assert len(out) == 30 and calls[0] == 30
+    assert [r.kp3d is not None for r in out] == [i % 3 != 2 for i in range(30)]
+    assert [r.pose is not None for r in out] == [i % 3 != 2 for i in range(30)]
+    assert all("fusion" in r.stages_ms for r in out)
