@@ -443,6 +443,94 @@ def test_an_event_sink_that_cannot_open_warns_once_per_fault(caplog):
     assert s.stats()["errors"] == 6
 
 
+def test_an_event_sink_whose_device_fails_on_a_pose_reconnects_and_goes_on(caplog):
+    """A device fault while handling a pose (the socket or port gone: DeviceError, OSError) is
+    counted, warned about, and the device closed and opened again; the next poses go to the
+    new connection."""
+    import logging
+
+    from mocapd.daemon.errors import DeviceIOError
+    from mocapd.daemon.sinks import EventSink
+
+    class Link(EventSink):
+        kind = "link"
+
+        def __init__(self):
+            super().__init__("link", queue_len=100, reconnect_max_s=0.01)
+            self.opens = self.closes = 0
+            self.seen = []
+
+        def _open(self):
+            self.opens += 1
+
+        def _close(self):
+            self.closes += 1
+
+        def _handle(self, pose):
+            if pose.seq == 1:
+                raise DeviceIOError("link: write failed (peer gone)")
+            if pose.seq == 3:
+                raise OSError(32, "Broken pipe")
+            self.seen.append((self.opens, pose.seq))
+
+    s = Link()
+    with caplog.at_level(logging.WARNING, logger="mocapd.daemon.sinks"):
+        s.start()
+        try:
+            for k in range(5):
+                s.submit(make_pose(seq=k, t_ns=k))
+            assert wait_for(lambda: len(s.seen) == 3)
+            st = s.stats()
+        finally:
+            s.stop(1.0)
+    assert s.seen == [(1, 0), (2, 2), (3, 4)] and s.closes == 3, (s.seen, s.closes)
+    assert st["running"] and st["connected"] and st["errors"] == 2 and "Broken pipe" in st["last_error"], st
+    warned = [r.getMessage() for r in caplog.records if "reconnecting" in r.getMessage()]
+    assert warned == ["sink link: link: write failed (peer gone); reconnecting",
+                      "sink link: [Errno 32] Broken pipe; reconnecting"], warned
+
+
+def test_a_file_sink_whose_drain_fails_at_stop_counts_the_poses_lost_and_still_closes(caplog):
+    """At stop a sink that keeps every pose (the file sinks) writes what is still queued; a
+    pose it cannot take then (not a fault it names) ends the drain: the poses left are counted
+    as drops and logged, and the file is still closed (its take complete up to there)."""
+    import logging
+
+    from mocapd.daemon.sinks import EventSink
+
+    class File(EventSink):
+        kind = "file"
+        keeps_every_pose = True
+
+        def __init__(self):
+            super().__init__("take", queue_len=100)
+            self.written, self.closed, self.busy = [], False, threading.Event()
+
+        def _handle(self, pose):
+            if pose.seq == 0:  # the loop's pose: the others queue behind it until the stop
+                self.busy.set()
+                self._stop.wait(10)
+            if pose.seq == 2:
+                raise TypeError("cannot encode pose 2")
+            self.written.append(pose.seq)
+
+        def _close(self):
+            self.closed = True
+
+    s = File()
+    s.start()
+    s.submit(make_pose(seq=0, t_ns=0))
+    assert s.busy.wait(5)
+    for k in range(1, 5):
+        s.submit(make_pose(seq=k, t_ns=k))
+    with caplog.at_level(logging.ERROR, logger="mocapd.daemon.sinks"):
+        s.stop(2.0)
+    st = s.stats()
+    assert s.written == [0, 1] and s.closed and not s.connected, s.written
+    assert st["drops"] == 2 and st["errors"] == 1 and st["queue"] == 0, st
+    assert "sink take: 2 queued pose(s) not written at stop (cannot encode pose 2)" in caplog.text
+
+
 # ----------------------------------------------------------------- WebSocket
 def ws_sink(**kw):
     (s,) = build_sinks([OutputConfig(kind="websocket", tcp_port=0, **kw)])
