@@ -1526,3 +1526,69 @@ def test_a_pipeline_that_fails_to_build_at_start_leaves_no_control_socket_behind
         svc.run()
     assert svc.control is None and not (tmp_path / "run" / "control.sock").exists()
     start_control(object(), tmp_path / "run" / "control.sock").stop()  # (its lock released)
+
+
+def test_journal_lines_carry_their_syslog_priority_under_systemd_only():
+    """Under systemd (JOURNAL_STREAM) each line starts with its level's syslog priority, so
+    journald files a warning as a warning (and `journalctl -p err` finds the errors); a
+    record's continuation lines are indented; on a terminal no prefix."""
+    from mocapd.daemon.service import JournalFormatter
+
+    def line(journal, level, msg="a\nb"):
+        return JournalFormatter(journal).format(logging.LogRecord("mocapd.x", level, __file__, 1, msg, (), None))
+
+    assert [line(True, lv)[:3] for lv in (logging.DEBUG, logging.INFO, logging.WARNING, logging.ERROR,
+                                          logging.CRITICAL)] == ["<7>", "<6>", "<4>", "<3>", "<2>"]
+    assert line(True, logging.WARNING) == "<4>WARNING mocapd.x: a\n  b"
+    assert line(False, logging.ERROR) == "ERROR mocapd.x: a\n  b"
+
+
+def test_a_preview_that_fails_to_start_or_to_stop_costs_the_daemon_nothing(tmp_path, caplog, monkeypatch):
+    """The preview page is optional: one whose start raises something other than a port
+    fault (a bug) is logged and the daemon runs without it; one whose stop raises leaves the
+    shutdown going on, the daemon's exit status 0."""
+    preview = pytest.importorskip("mocapd.daemon.preview")
+
+    class Page:
+        url = "http://127.0.0.1:1/"
+        stops = 0
+
+        def start(self):
+            return self
+
+        def watch(self, pipe):
+            pass
+
+        def __getattr__(self, name):  # set_estop, set_sinks, ...
+            if not name.startswith("set_"):
+                raise AttributeError(name)
+            return lambda *a, **k: None
+
+        def stop(self, timeout=None):
+            Page.stops += 1
+            raise RuntimeError("preview thread gone")
+
+    cfg = write_cfg(tmp_path / "m.toml").read_text().replace("[preview]\nenabled = false",
+                                                             "[preview]\nenabled = true\nport = 0")
+    (tmp_path / "p.toml").write_text(cfg)
+    for case in ("start", "stop"):
+        if case == "start":
+            def broken(*a, **k):
+                raise RuntimeError("no static files")
+            monkeypatch.setattr(preview.PreviewServer, "from_config", broken)
+        else:
+            monkeypatch.setattr(preview.PreviewServer, "from_config", lambda *a, **k: Page())
+        svc = Service(tmp_path / "p.toml", make_components(FakeRig(fps=100)), Notifier(env={}))
+        seen = {}
+
+        def script(svc=svc, seen=seen):
+            assert svc.started.wait(5)
+            assert wait_until(lambda: svc.pipeline.published > 10, 5)
+            seen["preview"] = svc.preview
+            kill(signal.SIGTERM)
+
+        _run_with(svc, script, caplog)
+        if case == "start":
+            assert seen["preview"] is None and "preview: cannot start: no static files" in caplog.text
+        else:
+            assert isinstance(seen["preview"], Page) and Page.stops >= 1 and svc.preview is None
