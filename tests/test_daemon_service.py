@@ -1592,3 +1592,50 @@ def test_a_preview_that_fails_to_start_or_to_stop_costs_the_daemon_nothing(tmp_p
             assert seen["preview"] is None and "preview: cannot start: no static files" in caplog.text
         else:
             assert isinstance(seen["preview"], Page) and Page.stops >= 1 and svc.preview is None
+
+
+def test_a_person_request_goes_to_the_pipeline_that_runs_now():
+    """`mocapd person` on the control socket: refused, saying to ask again, while the first
+    pipeline is built; once one runs, answered by it (after a reload, by the new one)."""
+    import types
+
+    from mocapd.daemon.errors import MocapError
+    from mocapd.daemon.service import _PipelineProxy
+
+    class Pipe:
+        def __init__(self, n):
+            self.n, self.asked = n, []
+
+        def request_person(self, action):
+            self.asked.append(action)
+            return {"id": self.n, "action": action}
+
+    svc = types.SimpleNamespace(pipeline=None)
+    proxy = _PipelineProxy(svc)
+    with pytest.raises(MocapError, match="still building its pipeline; ask again once it runs"):
+        proxy.request_person("next")
+    first, second = Pipe(1), Pipe(2)
+    svc.pipeline = first
+    assert proxy.request_person("next") == {"id": 1, "action": "next"}
+    svc.pipeline = second  # (a reload)
+    assert proxy.request_person("reacquire") == {"id": 2, "action": "reacquire"}
+    assert first.asked == ["next"] and second.asked == ["reacquire"]
+
+
+def test_a_reload_that_changes_an_endpoint_section_says_it_keeps_its_address(tmp_path, caplog):
+    """[metrics] or [preview] changed at a reload: the endpoints are not rebuilt (the pipeline
+    is), and the log says so, naming the section, instead of the change seeming applied."""
+    cfg = write_cfg(tmp_path / "m.toml")
+    svc = Service(cfg, make_components(FakeRig(fps=100)), Notifier(env={}))
+
+    def script():
+        assert svc.started.wait(5)
+        cfg.write_text(cfg.read_text().replace("port = 0", "port = 9109"))
+        kill(signal.SIGHUP)
+        assert wait_until(lambda: svc.reloads == 1, 5)
+        kill(signal.SIGTERM)
+
+    with caplog.at_level(logging.WARNING, logger="mocapd.daemon.service"):
+        _run_with(svc, script)
+    warned = [r.getMessage() for r in caplog.records if "keeps its address" in r.getMessage()]
+    assert warned == ["[metrics] changed: its endpoint keeps its address until a restart"], warned
