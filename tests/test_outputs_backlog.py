@@ -37,6 +37,7 @@ from mocapd.drivers.outputs.retarget import Retargeter
 
 sys.path.insert(0, str(Path(__file__).parent))
 from fake_ports.protocol_slowuart import DEVICES, SlowUart  # noqa: E402
+from fake_ports.protocol_slowuart import Serial as SlowUartPort  # noqa: E402
 from outputs_common import channels, make_pose  # noqa: E402
 
 needs_pty = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs a pseudo-terminal")
@@ -644,5 +645,93 @@ def test_a_port_that_keeps_no_count_is_not_flushed_before_the_off(clock):
         assert s.safe_offs == 1 and dev.discarded == 0 and not dev.flushed_at
         dev.run_dry()
         assert bytes(dev.received).endswith(b"T20\r#1P0#2P0\r")
+    finally:
+        s.driver.close()
+
+
+# ------------------------------------------------------------ a port that fails
+def test_an_estop_on_a_port_that_refuses_the_discard_still_sends_the_off_behind_the_queue(clock, caplog):
+    """The discard before a safe-off fails (tcflush refused: an adapter half gone): that is
+    logged naming the port, and the off is written all the same, behind what is queued (no cut:
+    nothing of it is lost to a flush), and the sink is not thrown off its link by it."""
+    dev = SlowUart("noflush", clock, bytes_per_s=330)
+    s = sink_on("slowuart://noflush")
+    try:
+        _, t = run(s, clock, 0.0, 1.0)
+        assert len(dev.queue) > 0
+
+        def refuse():
+            raise serial.SerialException("tcflush failed: [Errno 5] Input/output error")
+
+        s.driver.link.serial.reset_output_buffer = refuse
+        s.latch.trip("test")
+        clock.t = t
+        with caplog.at_level(logging.WARNING, logger="mocapd"):
+            s._tick(t)
+        assert s.safe_offs == 1 and s.connected and s.stats()["errors"] == 0
+        assert dev.discarded == 0 and not dev.flushed_at
+        assert any("slowuart://noflush: could not discard the queued output" in r.getMessage()
+                   and "Input/output error" in r.getMessage() for r in caplog.records)
+        dev.run_dry()
+        off = maestro.encode_targets("compact", [1, 2], [0, 0])
+        assert bytes(dev.received).endswith(off)
+        assert maestro_frames(bytes(dev.received))[-1] == [0.0, 0.0]
+    finally:
+        s.driver.close()
+
+
+def test_a_port_that_cannot_say_its_queue_is_a_fault_named_and_the_sink_reconnects(clock):
+    """out_waiting (TIOCOUTQ) failing with EIO, as a USB adapter unplugged mid-run gives it: the
+    tick's send is a device fault that names the port and says the device is gone; the sink
+    reports it (its thread goes on), and reconnects once the port answers again."""
+    dev = SlowUart("gone", clock, bytes_per_s=2000)
+    s = sink_on("slowuart://gone")
+    real = SlowUartPort.out_waiting
+    gone = {"now": False}
+
+    def out_waiting(port):
+        if gone["now"]:
+            raise OSError(5, "Input/output error")
+        return real.fget(port)
+
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(SlowUartPort, "out_waiting", property(out_waiting))
+            _, t = run(s, clock, 0.0, 0.3)
+            assert s.connected and s.sent > 0
+            gone["now"] = True
+            _, t = run(s, clock, t, 0.1)
+            st = s.stats()
+            assert not s.connected and st["errors"] >= 1
+            assert "slowuart://gone: out_waiting failed" in st["last_error"], st["last_error"]
+            assert "the device is gone" in st["last_error"]
+            gone["now"] = False
+            sent, _ = run(s, clock, t, 1.0)
+            assert s.connected and s.stats()["reconnects"] == 1 and len(sent) > 30
+        assert dev.received  # (the line ran)
+    finally:
+        s.driver.close()
+
+
+def test_a_clean_stops_wait_for_the_queue_ends_when_the_port_cannot_say_it(clock):
+    """wait_drained (a clean stop's wait for the ease to go out) on a port whose out_waiting
+    fails: the wait ends at the first failure (it asked again and again until the stop's time
+    ran out, on a port that would never answer), and the off is still written."""
+    SlowUart("mute", clock, bytes_per_s=2000)
+    s = sink_on("slowuart://mute")
+    try:
+        connected(s, clock)
+        asked = []
+
+        def out_waiting(port):
+            asked.append(1)
+            raise OSError(5, "Input/output error")
+
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(SlowUartPort, "out_waiting", property(out_waiting))
+            s.driver.wait_drained(clock() + 0.5, clock)  # (the clock stands still: only a failure ends it early)
+            assert len(asked) == 1
+            s.driver.safe_off()  # (its discard cannot ask either: logged, the off written behind)
+        assert bytes(DEVICES["mute"].queue).endswith(maestro.encode_targets("compact", [1, 2], [0, 0]))
     finally:
         s.driver.close()
