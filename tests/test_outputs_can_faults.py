@@ -983,3 +983,148 @@ def test_an_odrive_limit_a_float32_cannot_carry_is_a_config_error_naming_it():
         r"odrive commands: float too large to pack",
     ):
         make_driver(cfg)
+
+
+# ------------------------------------------------------------ a link that fails
+def test_a_can_bus_that_fails_to_open_is_reported_and_lets_go_of_the_ids_it_claimed():
+    """The interface is not there (no such SocketCAN device, or no CAN in the kernel): the
+    connect is a device fault naming the bus, retried, and the ids its claim took are let go
+    (held, the next attempt's own claim, or another mocapd's once the bus is up, was refused as
+    "sent by another process" for as long as this one ran)."""
+    from mocapd.daemon.errors import DeviceNotAvailable
+    from mocapd.drivers.outputs.hardware import CanLink, claim_can_ids
+
+    cfg = OutputConfig(kind="odrive", port="mocapd-nocan0", interface="socketcan", heartbeat_timeout_s=0,
+                       channels=channels("odrive", 1), ramp_s=0.5)
+    s = HardwareSink(cfg, make_driver(cfg), Retargeter(cfg.channels))
+    try:
+        s._tick(0.0)
+        assert not s.connected and s.stats()["errors"] == 1
+        assert "DeviceNotAvailable: CAN socketcan:mocapd-nocan0: " in s.last_error, s.last_error
+        ids = s.driver.link.claim_ids
+        assert ids and not s.driver.link._claims
+        held = claim_can_ids("socketcan", "mocapd-nocan0", ids)  # (another sender's claim: not refused)
+        assert len(held) == len(ids)
+        for h in held:
+            h.close()
+        s._tick(1.0)  # the retry claims again, and fails the same way (not "sent by another process")
+        assert not s.connected and "another process" not in s.last_error
+    finally:
+        s.driver.close()
+    # the link itself lets go, whoever opened it (not only a sink, whose failed connect closes it)
+    link = CanLink("mocapd-nocan0", "socketcan", 1_000_000)
+    link.claim_ids = set(ids)
+    with pytest.raises(DeviceNotAvailable, match="CAN socketcan:mocapd-nocan0"):
+        link.open()
+    assert not link._claims and not link.is_open
+    held = claim_can_ids("socketcan", "mocapd-nocan0", ids)
+    for h in held:
+        h.close()
+
+
+def _enobufs(n):
+    """A bus.send that refuses ``n`` times (None: always) with ENOBUFS, the interface's TX queue
+    full, as python-can's SocketCAN bus raises it, and sends the rest."""
+    import errno
+
+    refused = {"n": 0}
+
+    def wrap(real):
+        def send(msg, timeout=None):
+            if n is None or refused["n"] < n:
+                refused["n"] += 1
+                raise can.CanOperationError("Failed to transmit: No buffer space available", errno.ENOBUFS)
+            return real(msg, timeout)
+        return send
+
+    return wrap, refused
+
+
+def test_a_full_tx_queue_is_waited_for_and_one_that_stays_full_is_a_fault(request, monkeypatch):
+    """ENOBUFS (SocketCAN's TX queue full: a tick's burst to a dozen nodes) is tried again until
+    the queue takes the frame, which then goes out; a queue that stays full for SEND_TIMEOUT_S
+    (a bus nothing ACKs) is a device fault naming it, and the sink reconnects."""
+    from mocapd.drivers.outputs import hardware
+
+    chan = f"txq-{request.node.name}"
+    listener = can.Bus(chan, interface="virtual")
+    link = hardware.CanLink(chan, "virtual", 1_000_000)
+    try:
+        monkeypatch.setattr(hardware, "SEND_TIMEOUT_S", 30.0)  # (however slowly a loaded machine retries)
+        link.open()
+        wrap, refused = _enobufs(3)
+        link.bus.send = wrap(link.bus.send)
+        link.write(0x23, b"\x01\x02")
+        assert refused["n"] == 3 and link.frames_sent == 1
+        m = listener.recv(5.0)
+        assert m is not None and m.arbitration_id == 0x23 and bytes(m.data) == b"\x01\x02"
+    finally:
+        link.close()
+        listener.shutdown()
+
+    monkeypatch.setattr(hardware, "SEND_TIMEOUT_S", 0.01)
+    s = sink_on("odrive", chan, n=1, heartbeat_timeout_s=0)
+    try:
+        s._tick(0.0)
+        assert s.connected
+        wrap, refused = _enobufs(None)
+        s.driver.link.bus.send = wrap(s.driver.link.bus.send)
+        s.submit(BENT)
+        s._tick(0.01)
+        assert not s.connected and refused["n"] >= 2
+        assert f"CAN {chan}: send failed: TX queue full for 10 ms" in s.last_error, s.last_error
+        s._tick(1.0)  # a fresh bus: the retry connects
+        assert s.connected and s.stats()["reconnects"] == 1
+    finally:
+        s.driver.close()
+
+
+def test_a_bus_that_fails_to_receive_is_a_fault_naming_it(request):
+    """recv failing (the interface taken down: ENETDOWN) is a DeviceIOError naming the bus, what
+    the sink reports and reconnects on; never the OSError itself."""
+    import errno
+
+    from mocapd.daemon.errors import DeviceIOError
+    from mocapd.drivers.outputs.hardware import CanLink
+
+    chan = f"rxf-{request.node.name}"
+    link = CanLink(chan, "virtual", 1_000_000)
+    link.open()
+    try:
+        def recv(timeout=None):
+            raise can.CanOperationError("Error receiving: Network is down", errno.ENETDOWN)
+
+        link.bus.recv = recv
+        with pytest.raises(DeviceIOError, match=f"CAN {chan}: receive failed: .*Network is down"):
+            link.receive()
+    finally:
+        link.close()
+
+
+def test_a_stop_whose_heartbeat_read_fails_still_closes_the_link(request, monkeypatch):
+    """A clean stop's close waits for the nodes' heartbeats after the IDLE; a bus that fails to
+    receive then (unplugged as the daemon stops) ends that wait: the stop goes on, the IDLE
+    having been sent, and the bus is shut and its ids let go (a later start finds them free)."""
+    from mocapd.drivers.outputs import hardware
+
+    monkeypatch.setattr(hardware, "UNCLAIMED_INTERFACES", ())
+    chan = f"odc-{request.node.name}"
+    fake = FakeOdrive(chan, [1, 2])
+    s = sink_on("odrive", chan)
+    try:
+        _into_closed_loop(s, fake)
+        bus = s.driver.link.bus
+
+        def recv(timeout=None):
+            raise can.CanOperationError("Error receiving: No such device", 19)
+
+        bus.recv = recv
+        s._shutdown(0.1)
+        assert not s.connected and s.driver.link.bus is None and not s.driver.link._claims
+        assert wait_for(lambda: set(fake.state.values()) == {odrive.AXIS_STATE_IDLE}, 5.0), fake.state
+        held = hardware.claim_can_ids("virtual", chan, s.driver.link.claim_ids)
+        for h in held:
+            h.close()
+    finally:
+        s.driver.close()
+        fake.close()
