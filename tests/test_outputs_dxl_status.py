@@ -834,3 +834,29 @@ def test_the_dynamixel_link_budget_counts_the_health_read_the_chain_sees(monkeyp
     # status reads off: the goal frames alone
     off = make_driver(cfg.model_copy(update={"status_period_s": 0.0})).budget()
     assert off.bits_per_s == pytest.approx(b.bits_per_s - health)
+
+
+def test_a_health_read_due_when_an_e_stop_comes_is_read_under_it_at_once(bus):
+    """The health read found due while the torque is on waits to go out behind the next goal
+    frame; an e-stop comes first (no goal frame follows: the torque goes off). The read goes out
+    on its own right after the off, its replies waited for: a servo that overheated meanwhile is
+    reported under the e-stop, not a status period later (nor never, while the read waited for
+    a goal frame that the e-stop holds back)."""
+    s = sink_on(bus, status_timeout_ms=200.0)
+    try:
+        t = run(s, 0.0, 0.3)
+        assert s.connected and set(bus.torque.values()) == {1}
+        drv = s.driver
+        due = max(t, drv._next_status)
+        drv.poll_status(due)  # (what the tick at `due` does before its goal frame: the read is asked for)
+        assert drv._ask is not None and drv._reading is None
+        bus.overheat(2)
+        reads = bus.sync_reads
+        s.estop("test")
+        s._tick(due)
+        assert s.safe_offs == 1 and drv._ask is None
+        assert bus.sync_reads == reads + 1  # (answered before poll_status returned: it waited for the replies)
+        assert 2 in drv.device_faults and "overheating" in drv.device_faults[2], drv.device_faults
+        assert wait_for(lambda: set(bus.torque.values()) == {0})
+    finally:
+        s._shutdown(0.1)
