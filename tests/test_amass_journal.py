@@ -1,5 +1,6 @@
 """The AMASS sink's journal: a crash loses at most the last flush, never the take."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -696,3 +697,45 @@ def test_a_file_put_on_the_takes_name_meanwhile_is_kept_and_the_take_goes_beside
     assert (tmp_path / "take.npz").read_bytes() == b"someone else's"
     assert Path(s.stats()["path"]).name == "take-2.npz"
     assert np.load(tmp_path / "take-2.npz")["poses"].shape == (10, 72)
+
+
+def test_a_pose_with_another_betas_count_mid_take_is_refused_named_and_the_take_keeps_the_rest(tmp_path):
+    """A take's record layout follows its first pose's betas (10 here); a pose with 16 midway (a
+    body model swapped under a live sink) cannot go in that layout: it is refused, naming the
+    take and both counts, and every other pose before and after it is in the npz, 10 betas."""
+    poses = _poses(30)
+    odd = poses[15]
+    odd = dataclasses.replace(odd, betas=np.zeros(16))
+    (s,) = build_sinks([OutputConfig(kind="amass", path="b.npz")], config_dir=tmp_path)
+    s.start()
+    feed(s, poses[:15] + [odd] + poses[16:])
+    assert wait_until(lambda: s.stats()["processed"] == 29 and s.stats()["errors"] == 1, 10), s.stats()
+    s.stop(2.0)
+    st = s.stats()
+    assert st["errors"] == 1 and "b.npz: 16 betas in a take of 10" in st["last_error"], st["last_error"]
+    z = np.load(tmp_path / "b.npz")
+    np.testing.assert_array_equal(z["timestamps_ns"][~z["filled"]],
+                                  [p.timestamp_ns for k, p in enumerate(poses) if k != 15])
+    assert z["betas"].shape == (10,) and st["frames"] == 29
+
+
+def test_a_failing_recovery_of_earlier_takes_is_reported_and_the_live_take_goes_on(tmp_path, monkeypatch, caplog):
+    """The recovery of long leftover journals runs beside the live take: one that fails (a
+    folder it cannot read) is reported, its journals left for the next try, and the take records."""
+    real = amass.recover_leftovers
+
+    def recover_leftovers(base, small=None):
+        if small is False:
+            raise RecordingError(f"{base.parent}: cannot list: [Errno 13] Permission denied")
+        return real(base, small=small)
+
+    monkeypatch.setattr(amass, "recover_leftovers", recover_leftovers)
+    (s,) = build_sinks([OutputConfig(kind="amass", path="live.npz")], config_dir=tmp_path)
+    with caplog.at_level("WARNING", logger="mocapd"):
+        s.start()
+        feed(s, _poses(20))
+        assert wait_until(lambda: s.stats()["processed"] == 20 and s.stats()["errors"] == 1, 10), s.stats()
+        s.stop(2.0)
+    assert "Permission denied" in s.stats()["last_error"]
+    assert any("recovering earlier takes" in r.getMessage() for r in caplog.records)
+    assert np.load(tmp_path / "live.npz")["poses"].shape == (20, 72)

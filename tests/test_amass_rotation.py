@@ -316,3 +316,80 @@ def test_max_take_s_is_an_amass_key(tmp_path):
         ((_f, _line, key, msg),) = e.value.problems
         assert key == "outputs[0].max_take_s"
         assert msg == f"a {kind} output does not use max_take_s (a key of amass outputs)"
+
+
+def test_a_disk_full_at_the_rotations_flush_loses_no_pose(sink, tmp_path, monkeypatch):
+    """The take's frames still in memory when the pose that reaches max_take_s comes, and the
+    disk full at that moment: the rotation's flush is refused (reported), the take goes on with
+    that pose in it, and the rotation comes at a later pose once the disk has room; none lost."""
+    state = disk_full_switch(monkeypatch, amass)
+    monkeypatch.setattr(amass, "FLUSH_S", 1e9)  # (nothing flushed before the rotation's own flush)
+    monkeypatch.setattr(amass, "FLUSH_FRAMES", 10**6)
+    s = sink(tmp_path, max_take_s=1, fps=100)
+    first = _poses(20)
+    feed(s, first)
+    assert _wait(lambda: s.stats()["processed"] == 20 and len(s.writer._buf) == 20), _where(s)
+    state["full"] = True
+    at_1s = _poses(1, t0=1_000_000_000)
+    feed(s, at_1s)
+    assert _wait(lambda: s.stats()["processed"] == 21), _where(s)
+    assert s.stats()["errors"] == 1 and "No space left on device" in s.stats()["last_error"]
+    assert s.stats()["rotations"] == 0 and len(s.writer._buf) == 21  # (the pose is in the take)
+    state["full"] = False
+    monkeypatch.setattr(amass, "FLUSH_S", 0.0)
+    assert _wait(lambda: not s.writer._buf), _where(s)  # the idle flush: on disk now
+    later = _poses(5, t0=1_010_000_000)
+    feed(s, later)
+    s.stop(5.0)
+    z = _takes(tmp_path, ["take.npz", "take-2.npz"])
+    np.testing.assert_array_equal(np.concatenate([_pose_times(v) for v in z.values()]),
+                                  [p.timestamp_ns for p in first + at_1s + later])
+    assert len(_pose_times(z["take.npz"])) == 21 and s.stats()["rotations"] == 1
+
+
+def test_a_file_put_on_the_takes_name_before_its_rotation_is_kept(sink, tmp_path):
+    """Another program wrote the take's name while the take ran; at the rotation that file is
+    left as it is and the take closed goes under a free name beside it, the next one too."""
+    s = sink(tmp_path, max_take_s=1, fps=100)
+    poses = _poses(150)
+    feed(s, poses[:50])
+    assert _wait(lambda: s.stats()["processed"] == 50), _where(s)
+    (tmp_path / "take.npz").write_bytes(b"someone else's")
+    feed(s, poses[50:])
+    s.stop(5.0)
+    assert (tmp_path / "take.npz").read_bytes() == b"someone else's"
+    names = sorted(p.name for p in tmp_path.iterdir() if p.name != "take.npz")
+    assert len(names) == 2 and all(n.endswith(".npz") for n in names), names  # no journal left
+    z = _takes(tmp_path, names)
+    got = sorted(np.concatenate([_pose_times(v) for v in z.values()]).tolist())
+    assert got == [p.timestamp_ns for p in poses] and s.stats()["rotations"] == 1
+
+
+def test_a_rotated_take_whose_npz_cannot_be_written_keeps_its_journal(sink, tmp_path, monkeypatch, caplog):
+    """The npz of the take before, written in the rotation's thread, is refused (a disk full):
+    that is reported naming the journal it stays in, the live take goes on, and the journal is
+    recovered whole later (mocapd recover, the next sink)."""
+    real = amass._write_npz
+    calls = []
+
+    def write_npz(path, *a, **kw):
+        calls.append(path.name)
+        if len(calls) == 1:
+            raise RecordingError(f"{path}: cannot write npz: [Errno 28] No space left on device")
+        return real(path, *a, **kw)
+
+    monkeypatch.setattr(amass, "_write_npz", write_npz)
+    s = sink(tmp_path, max_take_s=1, fps=100)
+    poses = _poses(150)
+    with caplog.at_level("ERROR", logger="mocapd"):
+        feed(s, poses)
+        s.stop(5.0)
+    assert s.stats()["errors"] == 1 and "take is kept in" in s.stats()["last_error"], s.stats()["last_error"]
+    assert any("close of take" in r.getMessage() and "No space left" in r.getMessage() for r in caplog.records)
+    journal = journal_of(tmp_path / "take.npz")
+    assert journal.exists() and not (tmp_path / "take.npz").exists()
+    assert len(_pose_times(_takes(tmp_path, ["take-2.npz"])["take-2.npz"])) == 50
+    dest, _ = amass.recover(journal)
+    assert dest == tmp_path / "take.npz" and not journal.exists()
+    np.testing.assert_array_equal(_pose_times(_takes(tmp_path, ["take.npz"])["take.npz"]),
+                                  [p.timestamp_ns for p in poses[:100]])
