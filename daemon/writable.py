@@ -168,7 +168,10 @@ def write_marked_image(path: str | Path, img, mark: str, note: str = "") -> Path
     import cv2
 
     path = Path(path)
-    ok, buf = cv2.imencode(path.suffix.lower(), img)
+    try:
+        ok, buf = cv2.imencode(path.suffix.lower(), img)
+    except cv2.error:  # (a suffix no encoder has: OpenCV raises, it does not return False)
+        ok = False
     if not ok:
         raise ValueError(f"cannot encode an image as {path.suffix or 'suffix-less'} for {path}")
     data = mark_image(buf.tobytes(), mark, note)
