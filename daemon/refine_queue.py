@@ -90,6 +90,15 @@ def _check_input(p: Path) -> None:
         read_scene_header(p)
 
 
+def _attempts(d: dict) -> int:
+    """A job file's count of the worker's starts of it (0 when it has none); ValueError when it
+    is not a count (a hand-edited file: the worker compares and adds to it)."""
+    n = d.get("attempts", 0)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"attempts = {n!r}, not a count of starts")
+    return n
+
+
 @dataclass
 class Job:
     id: str
@@ -137,6 +146,7 @@ class RefineQueue:
             opts = d.get("options") or {}
             if not isinstance(opts, dict):
                 raise TypeError("options is not an object")
+            _attempts(d)
             err = d.get("error")
             return Job(str(d["id"]), str(d["input"]), state, float(d.get("created", 0)), opts, path,
                        None if err is None else str(err))
@@ -502,7 +512,7 @@ class RefineWorker:
         cleanly); returns the count. A start that never ends cleanly is a worker death."""
         try:
             d = json.loads(job.path.read_text())
-            d["attempts"] = max(0, int(d.get("attempts", 0)) + by)
+            d["attempts"] = max(0, _attempts(d) + by)
         except (OSError, ValueError, TypeError, AttributeError):  # gone or damaged: set aside elsewhere
             return 0
         _atomic_json(job.path, d)
@@ -518,7 +528,7 @@ class RefineWorker:
     def run_one(self, job: Job) -> Job:
         out = self.queue.out_dir(job)
         try:
-            attempts = json.loads(job.path.read_text()).get("attempts", 0)
+            attempts = _attempts(json.loads(job.path.read_text()))
         except (OSError, ValueError, AttributeError):
             attempts = 0
         if attempts >= MAX_ATTEMPTS:  # it took the worker down every time: do not start it again

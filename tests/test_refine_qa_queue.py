@@ -46,12 +46,18 @@ def test_damaged_job_files_are_reported_kept_and_do_not_stop_the_queue(tmp_path,
         "empty.json": "",
         "nokeys.json": "{}",
         "badtime.json": json.dumps({"id": "y", "input": str(scene_file), "created": "yesterday"}),
+        "badopts.json": json.dumps({"id": "z", "input": str(scene_file), "options": ["--iters", "3"]}),
     }
     for name, text in bad.items():
         (q.dir / "pending" / name).write_text(text)
         _old(q.dir / "pending" / name)
-    (q.dir / "running" / "dead.json").write_text("{")
-    _old(q.dir / "running" / "dead.json")
+    # in running/ (a job the worker resumes first), hand-edited: its count of starts is no number
+    # (the worker compared it with MAX_ATTEMPTS and crashed on it at every start, never counting it up)
+    running = {"dead.json": "{", "badcount.json": json.dumps({"id": "w", "input": str(scene_file), "created": 1.0,
+                                                              "attempts": "two"})}
+    for name, text in running.items():
+        (q.dir / "running" / name).write_text(text)
+        _old(q.dir / "running" / name)
     # status never crashes on them, and names them
     jobs = q.jobs()
     assert [j.id for j in jobs] == [good.id]
@@ -66,12 +72,14 @@ def test_damaged_job_files_are_reported_kept_and_do_not_stop_the_queue(tmp_path,
     assert q.result(good.id)["finished"]
     assert not list((q.dir / "pending").glob("*.json")) and not list((q.dir / "running").glob("*.json"))
     failed = {j.id: j for j in q.jobs("failed")}
-    for name, text in [*bad.items(), ("dead.json", "{")]:
+    for name, text in [*bad.items(), *running.items()]:
         kept = q.dir / "failed" / (name + ".damaged")
         assert kept.read_text() == text
         d = json.loads((q.dir / "failed" / name).read_text())
         assert name in d["error"] and str(kept) in d["error"]
         assert Path(name).stem in failed
+    assert "options is not an object" in failed["badopts"].error
+    assert "attempts = 'two', not a count" in failed["badcount"].error
 
 
 def test_a_job_file_being_written_is_left_alone(tmp_path):
