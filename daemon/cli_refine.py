@@ -104,7 +104,9 @@ def _done_note(q, job) -> str:
         res = q.result(job.id) or {}
     except (OSError, ValueError):  # (a damaged job file: its line says what it can)
         return ""
-    files = res.get("files") or {}
+    files = res.get("files") if isinstance(res, dict) else None  # (hand-edited: not a result)
+    if not isinstance(files, dict):
+        return ""
     f = files.get("mcap") or files.get("amass")
     if not f:
         return ""

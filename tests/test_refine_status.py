@@ -236,3 +236,25 @@ def test_the_workers_end_line_counts_jobs_done_failed_and_left(tmp_path, capsys,
     assert cli_refine.main(p.parse_args(["worker", "--once", "-c", str(toml)])) == 0
     out = capsys.readouterr().out
     assert "refine worker: 0 done, 0 failed, 2 left queued" in out, out
+
+
+def test_status_lists_a_done_job_whose_result_is_not_a_result(tmp_path, capsys):
+    """A done job file whose result (or its files) was hand-edited into something else: `refine
+    status` lists the job (and the others) instead of an AttributeError's traceback."""
+    import argparse
+    import json
+
+    from mocapd.daemon import cli_refine
+
+    q = RefineQueue(tmp_path / "q")
+    for jid, result in (("a", ["x"]), ("b", {"files": "take.refined.npz"}), ("c", {"files": {"amass": "c.npz"}})):
+        (q.dir / "done" / f"{jid}.json").write_text(json.dumps({"id": jid, "input": f"/takes/{jid}.mcap",
+                                                                 "created": 1.0, "result": result}))
+    toml = tmp_path / "refine.toml"
+    toml.write_text(f'[refine]\nqueue_dir = "{q.dir}"\n')
+    p = argparse.ArgumentParser()
+    cli_refine.add_arguments(p)
+    assert cli_refine.main(p.parse_args(["status", "-c", str(toml)])) == 0
+    out = capsys.readouterr().out
+    assert all(f"done     {j}  /takes/{j}.mcap" in out for j in "abc"), out
+    assert "poses: c.npz" in out and out.count("poses:") == 1, out
