@@ -484,3 +484,178 @@ def test_a_job_whose_folder_another_run_holds_stays_queued(tmp_path, scene_file)
     assert q.result(b.id)["finished"]
     RefineWorker(cfg, q).run(once=True)  # the folder is free again: resumed and done
     assert q.result(a.id)["finished"]
+
+
+def test_a_job_file_that_goes_while_the_queue_reads_it_is_no_error(tmp_path, scene_file):
+    """A pending job removed by hand (cancelled) or taken by another worker between the
+    queue's listing and its reading or moving of the file: the worker takes the next job,
+    and listing the damaged files or setting them aside skips the one that went."""
+    q = RefineQueue(tmp_path / "q")
+    a = q.submit(scene_file, {"overrides": TINY})
+    time.sleep(0.01)
+    b = q.submit(scene_file, {"overrides": TINY})
+    listed = q.jobs
+
+    def cancelled_meanwhile(state=None):
+        jobs = listed(state)
+        a.path.unlink()  # after the listing, before the claim's rename
+        return jobs
+
+    q.jobs = cancelled_meanwhile
+    got = q.claim()
+    assert got is not None and got.id == b.id and got.state == "running"
+    del q.jobs
+    (q.dir / "pending" / "half.json").write_text("{")
+    (q.dir / "pending" / "gone.json").write_text("{")
+    read = q._job
+
+    def gone_meanwhile(path, state):
+        if path.name == "gone.json":
+            path.unlink()
+        return read(path, state)
+
+    q._job = gone_meanwhile
+    assert [p.name for p, _ in q.damaged()] == ["half.json"]
+    del q._job
+    _old(q.dir / "pending" / "half.json")
+    found = q.damaged()
+    q.damaged = lambda *a: found
+    (q.dir / "pending" / "half.json").unlink()  # set aside by hand after the listing
+    assert q.set_aside_damaged() == [] and not list((q.dir / "failed").iterdir())
+
+
+class _Meddled:
+    """A backend during whose first job someone damages (``"damage"``) or removes
+    (``"remove"``) the job's file in running/."""
+
+    def __init__(self, how):
+        self.how = how
+
+    def run(self, job, out_dir, progress, should_stop=None):
+        out_dir.mkdir(parents=True)
+        (out_dir / "take.refined.npz").write_bytes(b"poses")
+        if self.how == "damage":
+            job.path.write_text('{"id": ')
+        elif self.how == "remove":
+            job.path.unlink()
+        self.how = None
+        return {"finished": True, "report": {}, "files": {"amass": str(out_dir / "take.refined.npz")}}
+
+
+def test_a_job_file_damaged_while_its_job_runs_still_records_the_result(tmp_path, scene_file):
+    cfg = refine_cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file, {"overrides": TINY})
+    w = RefineWorker(cfg, q, backend=_Meddled("damage"))
+    assert w.run(once=True) == 1 and w.tally == {"done": 1, "failed": 0}
+    (done,) = q.jobs("done")  # rebuilt from what the worker knew of the job
+    assert (done.id, done.input, done.options) == (job.id, job.input, job.options)
+    assert q.result(job.id)["files"]["amass"] == str(q.out_dir(job) / "take.refined.npz")
+    assert not q.jobs("running") and not list((q.dir / "failed").iterdir())
+
+
+def test_a_job_file_removed_while_its_job_runs_leaves_the_worker_running(tmp_path, scene_file, caplog):
+    """Removed by hand (to cancel it): nothing to record its end in; the worker says so and
+    goes on (it stopped as if the queue's disk could not be written, "make room")."""
+    import logging
+
+    cfg = refine_cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    job = q.submit(scene_file, {"overrides": TINY})
+    nxt = q.submit(scene_file, {"overrides": TINY})
+    w = RefineWorker(cfg, q, backend=_Meddled("remove"))
+    with caplog.at_level(logging.WARNING, logger="mocapd.refine"):
+        assert w.run(once=True) == 2
+    assert any(job.id in r.getMessage() and "is gone" in r.getMessage() for r in caplog.records)
+    assert [j.id for j in q.jobs()] == [nxt.id] and q.result(nxt.id) is not None
+    assert (q.out_dir(job) / "take.refined.npz").exists()  # its outputs are kept
+    assert q.read_status()["state"] == "stopped"
+
+
+class _StopsAtFirst:
+    """SIGTERM during the first job: it checkpoints and stays in running/."""
+
+    def __init__(self):
+        self.ran, self.worker = [], None
+
+    def run(self, job, out_dir, progress, should_stop=None):
+        self.ran.append(job.id)
+        self.worker.stop.set()
+        return {"finished": False, "step": 1}
+
+
+def test_a_stop_while_resuming_interrupted_jobs_starts_no_further_one(tmp_path, scene_file):
+    cfg = refine_cfg(tmp_path)
+    q = RefineQueue(cfg.queue_dir)
+    a = q.submit(scene_file, {"overrides": TINY})
+    time.sleep(0.01)
+    b = q.submit(scene_file, {"overrides": TINY})
+    q.claim(), q.claim()  # a worker died with both in running/ (one taken, the other by an older worker)
+    be = _StopsAtFirst()
+    w = be.worker = RefineWorker(cfg, q, backend=be)
+    w.run()
+    assert be.ran == [a.id]
+    assert [(j.id, j.state) for j in q.jobs()] == [(a.id, "running"), (b.id, "running")]
+    assert all(json.loads(j.path.read_text()).get("attempts", 0) == 0 for j in q.jobs())
+
+
+def test_a_status_that_cannot_be_written_is_warned_of_once_and_costs_nothing(tmp_path, monkeypatch, caplog):
+    import errno
+    import logging
+
+    from mocapd.daemon import refine_queue as rq
+
+    q = RefineQueue(tmp_path / "q")
+    q.write_status(state="idle")
+    real = rq._atomic_json
+
+    def full(path, data):
+        if path.name == rq.STATUS_FILE:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real(path, data)
+
+    monkeypatch.setattr(rq, "_atomic_json", full)
+    with caplog.at_level(logging.WARNING, logger="mocapd.refine"):
+        for step in range(3):
+            q.write_status(state="running", step=step)  # no exception: the status is a view
+    warned = [r.getMessage() for r in caplog.records if "cannot write its status" in r.getMessage()]
+    assert len(warned) == 1 and "No space left" in warned[0] and str(q.dir) in warned[0], warned
+    assert q.read_status()["state"] == "idle"  # the last one written
+    monkeypatch.setattr(rq, "_atomic_json", real)
+    q.write_status(state="running", step=3)
+    assert q.read_status()["step"] == 3
+    monkeypatch.setattr(rq, "_atomic_json", full)
+    caplog.clear()
+    with caplog.at_level(logging.WARNING, logger="mocapd.refine"):
+        q.write_status(state="idle")  # failing again after it could: warned again
+    assert len([r for r in caplog.records if "cannot write its status" in r.getMessage()]) == 1
+
+
+def test_the_ray_backend_without_ray_says_what_to_install(tmp_path, monkeypatch):
+    from mocapd.daemon.errors import ConfigError
+    from mocapd.daemon.refine_queue import RayBackend
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` fails as without the extra
+    with pytest.raises(ConfigError, match=r"refine.backend = \"ray\" needs the ray extra: pip install 'mocapd\[ray\]'"):
+        RayBackend(refine_cfg(tmp_path, backend="ray"))
+
+
+def test_submit_names_an_input_it_cannot_read_and_queues_nothing(tmp_path, scene_file, monkeypatch):
+    import builtins
+
+    from mocapd.daemon import refine_queue as rq
+    from mocapd.daemon.errors import MocapError
+
+    q = RefineQueue(tmp_path / "q")
+    real_open = builtins.open
+
+    def denied(p, *a, **k):  # (the tests run as root: a mode of 000 does not stop a read)
+        if str(p) == str(scene_file):
+            raise PermissionError(13, "Permission denied", str(p))
+        return real_open(p, *a, **k)
+
+    monkeypatch.setattr(rq, "open", denied, raising=False)
+    with pytest.raises(MocapError) as e:
+        q.submit(scene_file)
+    assert str(e.value) == f"refine: cannot read {scene_file}: Permission denied"
+    assert q.jobs() == [] and not list((q.dir / "pending").iterdir())
