@@ -302,3 +302,78 @@ def test_a_job_that_finds_the_disk_full_stays_queued_and_finishes_once_there_is_
     rc, _, err = _worker(tmp_path, "--once", limit=resource.RLIM_INFINITY)
     assert rc == 0, err
     assert [j.id for j in q.jobs("done")] == [job.id]
+
+
+def _refine_main(*argv) -> int:
+    import argparse
+
+    from mocapd.daemon import cli_refine
+
+    p = argparse.ArgumentParser()
+    cli_refine.add_arguments(p)
+    return cli_refine.main(p.parse_args(list(argv)))
+
+
+def test_refine_submit_without_a_recording_asks_which_and_queues_nothing(tmp_path, capsys):
+    (tmp_path / "c.toml").write_text(f'[refine]\nqueue_dir = "{tmp_path / "q"}"\n')
+    assert _refine_main("submit", "-c", str(tmp_path / "c.toml")) == 2
+    assert capsys.readouterr().err == "mocapd refine submit: which recording?\n"
+    assert not (tmp_path / "q").exists()
+
+
+def test_refine_of_a_recording_that_is_not_there_names_it_and_makes_no_folder(tmp_path):
+    from mocapd.daemon.errors import RecordingError
+
+    gone = tmp_path / "take.mcap"
+    with pytest.raises(RecordingError, match=f"^{gone}: no such recording$"):
+        _refine_main(str(gone), "--device", "cpu", "--no-progress")
+    assert list(tmp_path.iterdir()) == []  # (no take.refine/ beside it)
+
+
+def test_a_first_ctrl_c_asks_the_job_to_stop_a_second_interrupts(caplog):
+    """SIGTERM and a first Ctrl-C: the job stops at its next step (checkpointed, resumed
+    later); a second Ctrl-C is for a user who will not wait; the handlers are put back."""
+    import logging
+    import threading
+
+    from mocapd.daemon.cli_refine import _stop_on_signals
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        stop = threading.Event()
+        with _stop_on_signals(stop), caplog.at_level(logging.WARNING, logger="mocapd.refine"):
+            try:
+                signal.getsignal(sig)(sig, None)
+            except KeyboardInterrupt:  # (failed here: out of a test it would end the whole run)
+                pytest.fail(f"the first {sig.name} interrupted the job instead of asking it to stop")
+            assert stop.is_set()
+            if sig == signal.SIGINT:
+                assert any("Ctrl-C again to abort" in r.getMessage() for r in caplog.records)
+                with pytest.raises(KeyboardInterrupt):
+                    signal.getsignal(sig)(sig, None)
+            else:
+                signal.getsignal(sig)(sig, None)  # (a second SIGTERM: still the same stop)
+        assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+def test_a_foreground_job_says_where_its_poses_went_and_how_to_send_them_on(tmp_path, monkeypatch, capsys):
+    """The refined MCAP: the replay command that plays its refined poses to the config's
+    outputs; poses that were kept as they came in: said on stderr (not only in result.json)."""
+    from mocapd.fitting.anerf import job as job_mod
+
+    rec = tmp_path / "take.mcap"
+    rec.write_bytes(b"\x89MCAP0\r\n")
+    out = tmp_path / "take.refine"
+    res = {"finished": True, "files": {"mcap": str(out / "take.refined.mcap"), "amass": str(out / "take.refined.npz")},
+           "input_kept": "the refined poses explained the images worse: its input poses were written"}
+    seen = []
+    monkeypatch.setattr(job_mod, "run_job", lambda src, o, cfg, **kw: seen.append((src, o)) or res)
+    assert _refine_main(str(rec), "--device", "cpu", "--no-progress") == 0
+    cap = capsys.readouterr()
+    assert seen == [(rec, out)] and json.loads(cap.out) == res
+    assert f"mocapd refine: {res['input_kept']}\n" in cap.err
+    assert (f"mocapd replay {out / 'take.refined.mcap'} --poses /pose_refined -c CONFIG --out-poses POSES.npz"
+            in cap.err), cap.err
+    res.pop("input_kept"), res["files"].pop("mcap")  # a saved scene in: no MCAP to replay
+    assert _refine_main(str(rec), "--device", "cpu", "--no-progress") == 0
+    assert capsys.readouterr().err == ""
