@@ -369,6 +369,10 @@ def main(args) -> int:
     body = load_config(args.config).fitting.body if args.config else "open"
     views = [v.strip() for v in (getattr(args, "views", None) or "").split(",") if v.strip()]
     multiview = bool(args.multiview or len(views) > 1)
+    sync = getattr(args, "sync", None)
+    if sync and not multiview:  # (said before the footage is fetched or anything written)
+        print("mocapd demo: --sync needs several views (--multiview or --views)", file=sys.stderr)
+        return 2
     missing = missing_parts(multiview, body)
     if missing:
         print("mocapd demo cannot run the full pipeline yet; these parts are not built:", file=sys.stderr)
@@ -418,7 +422,6 @@ def main(args) -> int:
     if not args.realtime:
         cfg = cfg.model_copy(update={"cameras": [c.model_copy(update={"realtime": False}) for c in cfg.cameras]})
     synced = None
-    sync = getattr(args, "sync", None)
     if multiview and sync is not False:
         from mocapd.daemon.replay import SYNC_FRAMES, sync_pass
 
@@ -428,9 +431,6 @@ def main(args) -> int:
         # -48.5 ± 30.6 ms against +11.8 from the whole 100-frame clip)
         cfg, synced = sync_pass(cfg, calib, frames=SYNC_FRAMES)
         print(f"  timed over the first {synced.frames} frame sets", flush=True)
-    elif sync:
-        print("mocapd demo: --sync needs several views (--multiview or --views)", file=sys.stderr)
-        return 2
     from mocapd.daemon.preview import serve_for_cli
 
     with serve_for_cli(cfg.preview, enabled=not args.no_preview, optional=True) as preview:

@@ -356,3 +356,16 @@ def test_demo_on_the_real_clip_writes_everything(tmp_path, pose2sim_demo):
         assert word in r.stdout
     d = np.load(out / "poses.npz")
     assert d["poses"].shape == (6, 72)
+
+
+def test_sync_with_one_view_is_refused_before_any_work(tmp_path, monkeypatch, capsys):
+    """`--views cam01 --sync` was refused only once the footage was fetched (a download on a
+    first run) and the demo's calibration written into --out."""
+    from mocapd.daemon.cli import main
+
+    monkeypatch.setattr(demo, "_fetch", lambda: pytest.fail("the footage was fetched"))
+    out = tmp_path / "out"
+    assert main(["demo", "--views", "cam01", "--sync", "--out", str(out), "--no-preview", "--no-video"]) == 2
+    assert capsys.readouterr().err == "mocapd demo: --sync needs several views (--multiview or --views)\n"
+    assert not out.exists()
+
