@@ -358,6 +358,20 @@ def test_demo_on_the_real_clip_writes_everything(tmp_path, pose2sim_demo):
     assert d["poses"].shape == (6, 72)
 
 
+def _two_views(tmp_path, monkeypatch):
+    """The demo's footage faked as two 12-frame views cam01, cam02 (and their calibration)."""
+    from mocapd.calibration import formats
+    from mocapd.calibration.camera import CameraModel
+
+    cams = {n: CameraModel.from_fov(n, (64, 48), 60.0) for n in ("cam01", "cam02")}
+    vids = [write_video(tmp_path / f"{n}.avi", [np.full((48, 64, 3), i, np.uint8) for i in range(12)], 30)
+            for n in cams]
+    monkeypatch.setattr(demo, "missing_parts", lambda *a: [])
+    monkeypatch.setattr(demo, "_fetch", lambda: (tmp_path, vids))
+    monkeypatch.setattr(formats, "import_qca", lambda path: dict(cams))
+    return vids
+
+
 def test_sync_with_one_view_is_refused_before_any_work(tmp_path, monkeypatch, capsys):
     """`--views cam01 --sync` was refused only once the footage was fetched (a download on a
     first run) and the demo's calibration written into --out."""
@@ -369,3 +383,63 @@ def test_sync_with_one_view_is_refused_before_any_work(tmp_path, monkeypatch, ca
     assert capsys.readouterr().err == "mocapd demo: --sync needs several views (--multiview or --views)\n"
     assert not out.exists()
 
+
+def test_unknown_views_are_named_with_the_demos_before_anything_is_written(tmp_path, monkeypatch, capsys):
+    _two_views(tmp_path, monkeypatch)
+    args = argparse.Namespace(multiview=False, views="cam01,cam09", config=None, out=str(tmp_path / "out"),
+                              realtime=False, max_frames=None, no_preview=True, no_video=True, sync=None)
+    assert demo.main(args) == 2
+    assert "mocapd demo: unknown view(s) ['cam09']; the demo has ['cam01', 'cam02']" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "calibration.toml").exists()
+
+
+def test_a_demo_that_processes_no_frame_says_so_and_writes_no_poses(tmp_path, monkeypatch):
+    from mocapd.daemon import replay
+    from mocapd.daemon.errors import MocapError
+
+    _two_views(tmp_path, monkeypatch)
+    monkeypatch.setattr(replay, "run_replay", lambda cfg, **kw: replay.ReplayRun([], ["cam01"], 0.0, {}, {}))
+    args = argparse.Namespace(multiview=False, views=None, config=None, out=str(tmp_path / "out"), realtime=False,
+                              max_frames=None, no_preview=True, no_video=True, sync=None)
+    with pytest.raises(MocapError, match="^the demo processed no frame$"):
+        demo.main(args)
+    assert not (tmp_path / "out" / "poses.npz").exists()
+
+
+def test_a_body_model_that_does_not_load_is_a_missing_part(monkeypatch):
+    from mocapd.daemon.errors import MocapError
+    from mocapd.fitting import body_model
+
+    def damaged(name):
+        raise MocapError(f"{name}: the body model file is damaged")
+
+    monkeypatch.setattr(body_model, "load_body_model", damaged)
+    assert demo.missing_parts(False, "open") == ["shipped body model (open: the body model file is damaged)"]
+
+
+def test_the_mesh_is_drawn_without_the_rasterizer_where_the_rasterizer_draws_it(toy, monkeypatch):
+    """Without mocapd.drivers.cameras.raster, draw_mesh falls back to painter's ordered flat
+    shading: the same body, in the same place."""
+    from mocapd.calibration.camera import CameraModel
+
+    cam = CameraModel.from_fov("c", (160, 240), 60)
+    aa = np.zeros((24, 3))
+    aa[0] = [np.pi, 0, 0]  # y up body into the y-down camera
+    xc = toy.vertices(aa.reshape(1, 72), None, np.array([[0.0, -0.9, 3.0]]))[0]
+    uv = cam.project_cam(xc)
+    faces = np.asarray(toy.faces)
+    drawn = {}
+    for how in ("raster", "fallback"):
+        if how == "fallback":
+            monkeypatch.setitem(sys.modules, "mocapd.drivers.cameras.raster", None)  # (import fails)
+        img = np.full((240, 160, 3), 30, np.uint8)
+        demo.draw_mesh(img, xc, uv, faces)
+        drawn[how] = np.abs(img.astype(int) - 30).sum(axis=2) > 20
+    a, b = drawn["raster"], drawn["fallback"]
+    assert a.sum() > 500 and (a & b).sum() > 0.98 * a.sum()  # (it fills more: both sides of each face)
+
+    def box(m):
+        ys, xs = np.nonzero(m)
+        return np.array([xs.min(), ys.min(), xs.max(), ys.max()])
+
+    assert np.abs(box(a) - box(b)).max() <= 2, (box(a), box(b))
