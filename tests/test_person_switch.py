@@ -5,6 +5,7 @@ real footage is in test_multiperson_real.py."""
 
 from __future__ import annotations
 
+import json
 import sys
 import threading
 from pathlib import Path
@@ -604,3 +605,64 @@ def test_a_next_whose_person_the_looped_files_start_does_not_show_ends_nobody_no
     p = pipe.stats()["person"]
     assert p["last"]["result"] == "nobody" and "nobody followed" in p["last"]["message"], p["last"]
     assert p["followed"] is None
+
+
+def test_mocapd_person_describes_each_state_the_daemon_reports():
+    from mocapd.daemon.cli_person import describe
+
+    assert describe({"check": False, "off": "one camera: no person check"}) == \
+        "no person check: one camera: no person check"
+    assert describe({"check": False}) == "no person check: off"
+    assert describe({"check": True, "followed": None, "pending": "next",
+                     "last": {"id": 3, "action": "reacquire", "message": "nobody in view"}}) == \
+        ("following nobody (no two views agree on anyone); a 'next' request in progress; "
+         "last request (3, reacquire): nobody in view")
+    assert describe({"check": True, "followed": [1, 2, 0.5], "views": []}) == \
+        "following the person at (1.00, 2.00, 0.50) m, seen by no view now"
+
+
+def _scripted(monkeypatch, replies):
+    """The daemon's replies in turn (an exception: raised), to both the request and each status read."""
+    from mocapd.daemon import cli_person, control
+
+    replies = list(replies)
+
+    def send(cmd, sock=None, **kw):
+        r = replies.pop(0)
+        if isinstance(r, Exception):
+            raise r
+        return r
+
+    monkeypatch.setattr(control, "send_command", send)
+    monkeypatch.setattr(cli_person, "send_command", send)
+    monkeypatch.setattr(cli_person, "POLL_S", 0.0)
+
+
+def test_mocapd_person_says_a_daemon_still_starting_and_gives_its_reply_as_json(monkeypatch, capsys):
+    from mocapd.daemon.cli import main as cli_main
+
+    _scripted(monkeypatch, [{"ok": True, "person": None}] * 2)
+    assert cli_main(["person"]) == 0
+    assert capsys.readouterr().out == "no person reported (the daemon may still be starting)\n"
+    assert cli_main(["person", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == {"ok": True, "person": None}
+    last = {"id": 7, "action": "next", "result": "switched", "message": "now following the person at (1, 0, 0) m"}
+    _scripted(monkeypatch, [{"ok": True, "requested": {"id": 7}, "person": {}},
+                            {"ok": True, "person": {"last": last}}])
+    assert cli_main(["person", "--next", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["person"]["last"] == last  # (the outcome, not only the request)
+
+
+def test_mocapd_person_says_when_the_daemon_goes_or_a_later_request_replaces_its_own(monkeypatch, capsys):
+    from mocapd.daemon.cli import main as cli_main
+    from mocapd.daemon.errors import DeviceNotAvailable
+
+    asked = {"ok": True, "requested": {"id": 4}, "person": {"sets_checked": 10}}
+    _scripted(monkeypatch, [asked, DeviceNotAvailable("no running mocapd at /run/x.sock")])
+    assert cli_main(["person", "--next"]) == 1
+    assert capsys.readouterr().err == "mocapd person: request 4 (next) sent, then: no running mocapd at /run/x.sock\n"
+    later = {"id": 5, "action": "reacquire", "result": "reacquired", "message": "now following the person at ..."}
+    _scripted(monkeypatch, [asked, {"ok": True, "person": {"last": later}}])
+    assert cli_main(["person", "--next"]) == 1
+    assert capsys.readouterr().err == ("mocapd person: request 4 (next) was replaced by a later one (request 5, "
+                                       "reacquire): now following the person at ...\n")
