@@ -308,3 +308,52 @@ def test_a_live_recordings_start_lies_before_every_cameras_first_frame(tmp_path,
     firsts = {k: v[0].timestamp_ns for k, v in r.frames.items()}
     assert firsts["right"] < firsts["left"]  # (the case: its first frame lies before the other's)
     assert r.start_ns <= min(firsts.values()), (r.start_ns, firsts)
+
+
+def test_a_camera_that_fails_mid_take_is_named_and_the_take_so_far_is_kept(tmp_path, monkeypatch):
+    """One camera's driver fails while recording: record() raises its error (the CLI names it),
+    the other camera's thread stops too, the take written so far is a whole file, and every
+    camera is closed."""
+    from mocapd.daemon.cli_record import record
+    from mocapd.daemon.config import load_config
+    from mocapd.daemon.errors import DeviceNotAvailable
+    from mocapd.drivers import cameras
+    from mocapd.drivers.frame import Frame
+
+    closed, reads = [], {}
+
+    class Flaky:
+        at_end = False
+        stats = cameras.CameraStats()
+
+        def __init__(self, cfg, model=None):
+            self.name, self.n = cfg.name, 0
+
+        def open(self):
+            return self
+
+        def read(self, timeout):
+            time.sleep(0.005)
+            reads[self.name] = self.n
+            if self.name == "left" and self.n >= 400:  # (a bound, should it be read on and on)
+                self.at_end = True
+                return None
+            if self.name == "right" and self.n == 3:
+                raise DeviceNotAvailable("right: the USB camera was unplugged")
+            if self.name == "left" and self.n % 2:
+                self.n += 1
+                return None  # (nothing this time: read again)
+            self.n += 1
+            return Frame(self.name, np.zeros((8, 8, 3), np.uint8), time.monotonic_ns(), seq=self.n)
+
+        def close(self):
+            closed.append(self.name)
+
+    monkeypatch.setattr(cameras, "open_camera", Flaky)
+    out = tmp_path / "take.mcap"
+    with pytest.raises(DeviceNotAvailable, match="right: the USB camera was unplugged"):
+        record(load_config(write_config(tmp_path)), out)
+    r = read_recording(out)
+    assert r.complete and len(r.frames["right"]) == 3
+    assert reads["left"] < 400  # it stopped with the other
+    assert sorted(closed) == ["left", "right"]
