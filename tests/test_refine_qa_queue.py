@@ -659,3 +659,26 @@ def test_submit_names_an_input_it_cannot_read_and_queues_nothing(tmp_path, scene
         q.submit(scene_file)
     assert str(e.value) == f"refine: cannot read {scene_file}: Permission denied"
     assert q.jobs() == [] and not list((q.dir / "pending").iterdir())
+
+
+def test_a_device_is_checked_and_named_where_it_came_from(monkeypatch):
+    import torch
+
+    from mocapd.daemon.errors import ConfigError
+    from mocapd.fitting.anerf.trainer import pick_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert pick_device("auto") == torch.device("cpu")
+    with pytest.raises(ConfigError, match=r"^--device = 'gpu0': not a torch device \(use \"auto\""):
+        pick_device("gpu0", "--device")
+    with pytest.raises(ConfigError, match=r"^refine.device = 'meta': mocapd runs A-NeRF on \"cpu\", \"cuda\" or"):
+        pick_device("meta")
+    monkeypatch.setattr(torch.backends.mps, "is_available", lambda: False)
+    with pytest.raises(ConfigError, match=r"^refine.device = 'mps': MPS is not available here"):
+        pick_device("mps")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # a machine of one GPU
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    one = r"^refine.device = 'cuda:1': this machine has 1 CUDA GPU\(s\) \(cuda:0..cuda:0\)"
+    with pytest.raises(ConfigError, match=one):
+        pick_device("cuda:1")
+    assert pick_device("auto") == torch.device("cuda") and pick_device("cuda:0") == torch.device("cuda:0")
