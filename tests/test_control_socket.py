@@ -4,6 +4,7 @@ unlinked."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 
@@ -187,13 +188,11 @@ def test_a_server_of_another_user_is_refused_by_its_peer_uid():
         shutil.rmtree(base, ignore_errors=True)
 
 
-@pytest.mark.parametrize("reply", [b"[1, 2]\n", b'{"ok": true}\n', b'"ok"\n'])
-def test_a_reply_that_is_not_the_daemons_is_a_clear_error(tmp_path, capsys, reply):
-    """A socket that answered JSON of another shape (a list, no "estop" key: another program,
-    another version) made ``mocapd estop`` end in a traceback."""
+@contextlib.contextmanager
+def _answering_once(tmp_path, reply: bytes):
+    """A control socket (``tmp_path/run/control.sock``) that is not a daemon's: it reads one
+    request and sends ``reply``. Yields its path."""
     import threading
-
-    from mocapd.daemon.cli import main
 
     d = tmp_path / "run"
     d.mkdir(mode=0o700)
@@ -211,10 +210,20 @@ def test_a_reply_that_is_not_the_daemons_is_a_clear_error(tmp_path, capsys, repl
     t = threading.Thread(target=answer, daemon=True)
     t.start()
     try:
-        assert main(["estop", "--socket", str(path)]) == 2
+        yield path
     finally:
         t.join(5)
         srv.close()
+
+
+@pytest.mark.parametrize("reply", [b"[1, 2]\n", b'{"ok": true}\n', b'"ok"\n'])
+def test_a_reply_that_is_not_the_daemons_is_a_clear_error(tmp_path, capsys, reply):
+    """A socket that answered JSON of another shape (a list, no "estop" key: another program,
+    another version) made ``mocapd estop`` end in a traceback."""
+    from mocapd.daemon.cli import main
+
+    with _answering_once(tmp_path, reply) as path:
+        assert main(["estop", "--socket", str(path)]) == 2
     err = capsys.readouterr().err
     assert f"control socket {path}: bad reply" in err and "Traceback" not in err
 
@@ -276,31 +285,11 @@ def test_stats_that_json_cannot_write_are_sent_as_text_not_refused(tmp_path):
 
 
 def test_a_reply_that_is_not_json_is_a_clear_error(tmp_path):
-    import threading
-
     from mocapd.daemon.errors import MocapError
 
-    d = tmp_path / "run"
-    d.mkdir(mode=0o700)
-    path = d / "control.sock"
-    srv = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    srv.bind(str(path))
-    srv.listen(1)
-
-    def answer():
-        conn, _ = srv.accept()
-        with conn:
-            conn.recv(1000)
-            conn.sendall(b"LATCHED\n")
-
-    th = threading.Thread(target=answer, daemon=True)
-    th.start()
-    try:
+    with _answering_once(tmp_path, b"LATCHED\n") as path:
         with pytest.raises(MocapError, match=f"control socket {path}: bad reply 'LATCHED'"):
             send_command("estop", path)
-    finally:
-        th.join(5)
-        srv.close()
 
 
 def test_a_runtime_folder_that_is_a_file_is_refused_naming_it(tmp_path):
