@@ -870,3 +870,152 @@ def test_a_damaged_record_outside_the_chunks_ends_the_read_naming_its_byte(tmp_p
     r = read_recording(path, images=False)
     assert not r.complete and r.report.read_bytes == pos
     assert r.report.error.startswith(f"corrupt record at byte {pos} (opcode 0xc): ")
+
+
+def test_a_disk_that_refuses_the_start_record_is_a_recording_error_and_the_file_still_gets_it(tmp_path, frames):
+    """The ``mocapd`` metadata (the take's start) is written before the first message: a disk
+    that refuses it is a RecordingError naming the file, and the next write writes it, so the
+    file keeps its start and the frames written once there is room again."""
+    path = tmp_path / "r.mcap"
+    rec = McapRecorder(path)
+    real = rec._w.add_metadata
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    rec._w.add_metadata = full
+    with pytest.raises(RecordingError, match=rf"writing {path}: .*No space left on device"):
+        rec.write_frame(frames[0])
+    rec._w.add_metadata = real
+    for f in frames[1:]:
+        rec.write_frame(f)
+    rec.close()
+    r = read_recording(path)
+    assert r.complete and not r.report.truncated
+    assert int(r.metadata["mocapd"]["start_monotonic_ns"]) == frames[0].timestamp_ns
+    assert [f.timestamp_ns for f in r.frames["a"]] == [f.timestamp_ns for f in frames[1:]]
+
+
+class _Ticks:
+    """The flusher's stop event: ``n`` ticks, then stop (a flusher still ticking past ``n`` fails)."""
+
+    def __init__(self, n):
+        self.n, self.waits = n, 0
+
+    def wait(self, _period):
+        self.waits += 1
+        assert self.waits <= self.n + 1, "the flusher did not stop"
+        return self.waits > self.n
+
+
+def test_the_flusher_logs_a_refusing_disk_every_100th_tick_with_the_count(tmp_path, frames, caplog):
+    """250 refused flushes in a row (a full disk for a minute): the first is logged, then the
+    count at every 100th, not 250 lines."""
+    import weakref
+
+    rec = McapRecorder(tmp_path / "r.mcap", RecordingConfig(chunk_seconds=3600))
+    rec.write_frame(frames[0])
+    rec._pending_since = time.monotonic() - 7200  # a chunk open past chunk_seconds
+    real = rec._w.flush
+
+    def full():
+        raise OSError(28, "No space left on device")
+
+    rec._w.flush = full
+    try:
+        with caplog.at_level("INFO", logger="mocapd.recording"):
+            McapRecorder._flush_loop(weakref.ref(rec), _Ticks(250), 0.0)
+    finally:
+        rec._w.flush = real
+        rec.close()
+    logged = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(logged) == 3 and "flush failed" in logged[0]
+    assert "100 flushes refused so far" in logged[1] and "200 flushes refused so far" in logged[2]
+    assert all("No space left on device" in m for m in logged)
+
+
+def test_the_flusher_ends_with_its_recorder_closed_or_gone(tmp_path):
+    import gc
+    import weakref
+
+    rec = McapRecorder(tmp_path / "r.mcap")
+    rec.close()
+    ticks = _Ticks(50)
+    McapRecorder._flush_loop(weakref.ref(rec), ticks, 0.0)
+    assert ticks.waits == 1
+    rec = McapRecorder(tmp_path / "s.mcap")
+    ref = weakref.ref(rec)
+    rec._stop.set()  # (its own flusher out of the way)
+    rec._flusher.join(5.0)
+    del rec
+    gc.collect()
+    ticks = _Ticks(50)
+    McapRecorder._flush_loop(ref, ticks, 0.0)
+    assert ticks.waits == 1
+
+
+def test_flush_puts_what_was_written_on_disk_and_a_closed_recorder_refuses_writes(tmp_path, frames):
+    path = tmp_path / "r.mcap"
+    rec = McapRecorder(path, RecordingConfig(chunk_seconds=3600))
+    for f in frames[:3]:
+        rec.write_frame(f)
+    rec.flush()
+    r = read_recording(path)  # still open for writing: the chunks so far read whole
+    assert len(r.frames["a"]) == 3 and r.lost_bytes == 0 and r.report.truncated
+    rec.close()
+    rec.flush()  # a no-op once closed
+    cam = CameraModel("a", np.array([[80.0, 0, 48], [0, 80, 36], [0, 0, 1]]), np.zeros(5), (96, 72))
+    with pytest.raises(RecordingError, match="is closed"):
+        rec.write_calibration({"a": cam})
+    with pytest.raises(RecordingError, match="is closed"):
+        rec.write_calibration({"a": cam}, timestamp_ns=frames[0].timestamp_ns)
+    assert len(read_recording(path).frames["a"]) == 3
+
+
+def test_frames_off_records_the_rest_without_images(tmp_path, frames):
+    path = tmp_path / "r.mcap"
+    with McapRecorder(path, RecordingConfig(frames=False)) as rec:
+        for i, f in enumerate(frames):
+            rec.write_frame(f)
+            rec.write_keypoints(kp2("a", f.timestamp_ns, i))
+    r = read_recording(path)
+    assert r.frames == {} and not any(t.endswith(("/image", "/depth")) for t in r.topics)
+    assert [k.timestamp_ns for k in r.keypoints["a"]] == [f.timestamp_ns for f in frames]
+
+
+def test_a_recording_written_without_chunks_reads_whole(tmp_path):
+    """MCAP lets messages stand outside chunks (a writer with chunking off, as other tools
+    write): they are read as those inside one."""
+    import base64
+
+    import cv2
+    from mcap.writer import Writer
+
+    path = tmp_path / "flat.mcap"
+    with open(path, "wb") as fh:
+        w = Writer(fh, use_chunking=False)
+        w.start(profile="", library="test")
+        sid = w.register_schema("foxglove.CompressedImage", "jsonschema",
+                                json.dumps(SCHEMAS["foxglove.CompressedImage"]).encode())
+        ch = w.register_channel("/A/image", "json", sid)
+        for i in range(4):
+            jpg = cv2.imencode(".jpg", np.full((16, 16, 3), 40 * i, np.uint8))[1].tobytes()
+            t = 1_000_000_000 + i * 33_333_333
+            p = {"timestamp": {"sec": t // 10**9, "nsec": t % 10**9}, "frame_id": "A", "format": "jpeg",
+                 "seq": i, "data": base64.b64encode(jpg).decode()}
+            w.add_message(ch, log_time=t, publish_time=t, data=json.dumps(p).encode())
+        w.finish()
+    r = read_recording(path)
+    assert r.complete and [f.seq for f in r.frames["A"]] == [0, 1, 2, 3]
+    assert r.start_ns is None  # no mocapd metadata: no stored start
+
+
+def test_a_take_of_many_bad_messages_logs_five_and_then_the_count(tmp_path, caplog):
+    path = tmp_path / "bad.mcap"
+    _hand_written_mcap(path, 10, {i: "json" for i in range(1, 9)})
+    with caplog.at_level("WARNING", logger="mocapd.recording"):
+        r = read_recording(path)
+    assert [f.seq for f in r.frames["A"]] == [0, 9] and len(r.report.bad_messages) == 8
+    named = [m for m in caplog.messages if m.endswith("; skipped")]
+    assert len(named) == 5 and "/A/image at 0.033 s" in named[0]
+    assert any("8 messages did not decode and were skipped" in m for m in caplog.messages)
