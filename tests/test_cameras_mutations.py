@@ -1232,3 +1232,82 @@ def test_a_source_whose_first_frame_lies_after_the_start_is_due_at_once_when_it_
         assert f2.timestamp_ns - f.timestamp_ns == 33_333_333
     finally:
         cam.close()
+
+
+def _small_take(path, n, period_ns=40_000_000, **writer_kw):
+    """``n`` 8x8 JPEG frames on /A/image ``period_ns`` apart from 0, written by the mcap library
+    (``writer_kw``: its Writer's options, e.g. no statistics in the summary)."""
+    from mcap.writer import Writer
+
+    from mocapd.drivers.recording import SCHEMAS
+
+    with open(path, "wb") as fh:
+        w = Writer(fh, **writer_kw)
+        w.start(profile="", library="test")
+        sid = w.register_schema("foxglove.CompressedImage", "jsonschema",
+                                json.dumps(SCHEMAS["foxglove.CompressedImage"]).encode())
+        ch = w.register_channel("/A/image", "json", sid)
+        w.add_metadata("mocapd", {"start_monotonic_ns": "0"})
+        for i in range(n):
+            t = i * period_ns
+            w.add_message(ch, log_time=t, publish_time=t,
+                          data=json.dumps(_jpeg_payload(np.full((8, 8, 3), 9 * i, np.uint8), t, i)).encode())
+        w.finish()
+    return path
+
+
+def _cut_at_the_summary(path):
+    """The file up to its summary: every chunk whole, no summary, no footer (a take cut off
+    as its recorder finished)."""
+    data = path.read_bytes()
+    summary_start = struct.unpack_from("<Q", data, len(data) - 8 - 29 + 9)[0]
+    path.write_bytes(data[:summary_start])
+
+
+@pytest.mark.parametrize("how", ["cut", "no statistics"])
+def test_a_recording_without_a_summary_loops_at_its_own_frame_period_not_fps(tmp_path, how):
+    """A 25 fps take whose summary does not give its frame period (cut off before it, or
+    written without statistics) looped at the config's fps: each pass began a 10 fps period
+    after the last frame, a 60 ms hole. The period is now the first pass's frames' spacing."""
+    from mocapd.drivers.cameras.mcap_replay import McapCamera
+
+    path = _small_take(tmp_path / "t.mcap", 3, use_statistics=how == "cut")
+    if how == "cut":
+        _cut_at_the_summary(path)
+    cfg = CameraConfig(name="A", kind="mcap", path=str(path), realtime=False, loop=True, fps=10)
+    assert McapCamera(cfg).span_ns() is None  # (asked before the open, as a rig's timeline may)
+    with open_camera(cfg) as cam:
+        pts = [cam.read(1.0).meta["pts_ns"] for _ in range(7)]
+    assert pts == [i * 40_000_000 for i in range(7)]
+
+
+def test_a_recordings_length_is_its_summarys_and_a_one_frame_one_loops_at_the_configured_rate(tmp_path):
+    """span_ns (asked before the open too, as a rig's timeline may) is the summary's last
+    message + one frame period; one message gives no spacing: the config's fps."""
+    from mocapd.drivers.cameras.mcap_replay import McapCamera
+
+    path = _small_take(tmp_path / "three.mcap", 3)
+    assert McapCamera(CameraConfig(name="A", kind="mcap", path=str(path), fps=10)).span_ns() == 120_000_000
+    path = _small_take(tmp_path / "t.mcap", 1)
+    cfg = CameraConfig(name="A", kind="mcap", path=str(path), realtime=False, loop=True, fps=10)
+    assert McapCamera(cfg).span_ns() is None
+    with open_camera(cfg) as cam:
+        assert [cam.read(1.0).meta["pts_ns"] for _ in range(3)] == [0, 100_000_000, 200_000_000]
+
+
+def test_a_file_that_is_not_an_mcap_fails_the_camera_open_naming_it(tmp_path):
+    path = tmp_path / "take.mcap"
+    path.write_bytes(b"a text file, not a recording")
+    with pytest.raises(DeviceNotAvailable, match=rf"camera A: {path} is not an MCAP file"):
+        open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False)).open()
+
+
+def test_a_looping_recording_damaged_between_passes_is_a_named_device_error(tmp_path):
+    """The file is overwritten while it plays (a new take recorded to the same path, half
+    written): the rewind's read names the file and what is wrong with it, as the open does."""
+    path = _small_take(tmp_path / "t.mcap", 3)
+    with open_camera(CameraConfig(name="A", kind="mcap", path=str(path), realtime=False, loop=True)) as cam:
+        assert [cam.read(1.0).meta["recorded_seq"] for _ in range(3)] == [0, 1, 2]
+        path.write_bytes(b"\x89MCAP0\r")  # cut inside its magic
+        with pytest.raises(DeviceNotAvailable, match=rf"camera A: {path} is not an MCAP file"):
+            cam.read(1.0)
