@@ -80,8 +80,6 @@ class McapCamera(_TimelineSource):
         self._last_rec_ns: int | None = None
         self._pending_depth: np.ndarray | None = None
         self._span = _UNREAD  # span_ns() from the summary, read once
-        self._first_rec_ns: int | None = None  # the first pass's first frame time and frame count
-        self._n_rec = 0  # (the frame period where the summary gives none: _measure_period)
 
     def _open_internal(self) -> None:
         if self._it is not None:
@@ -166,7 +164,6 @@ class McapCamera(_TimelineSource):
             paired = nxt is not None and nxt.topic == self._depth_topic and _ns_or_none(nxt) == t_rec
             if paired:
                 self._next_msg()
-            self._measure_period(t_rec)
             if late:
                 self._last_rec_ns = t_rec
                 self._pending_depth = None
@@ -193,18 +190,6 @@ class McapCamera(_TimelineSource):
             self._last_rec_ns = t_rec
             self._pending_depth = depth
             return img, t_rec - self._start_ns, {"recorded_ts_ns": t_rec, "recorded_seq": m.payload.get("seq")}
-
-    def _measure_period(self, t_rec: int) -> None:
-        """Without a summary to take the frame period from (a cut recording, a writer without
-        statistics) it is the first pass's frames' mean spacing: the config's fps (30 by
-        default) looped a cut 25 fps take with a hole of a frame at each wrap."""
-        if self._span is not None or self.loops:
-            return
-        if self._first_rec_ns is None:
-            self._first_rec_ns = t_rec
-        self._n_rec += 1
-        if self._n_rec > 1 and t_rec > self._first_rec_ns:
-            self._period_ns = int(round((t_rec - self._first_rec_ns) / (self._n_rec - 1)))
 
     def _skip(self, m, e: Exception) -> None:
         """A message that does not decode: counted, named, left out (only on the first pass)."""
