@@ -1265,10 +1265,11 @@ def _cut_at_the_summary(path):
 
 
 @pytest.mark.parametrize("how", ["cut", "no statistics"])
-def test_a_recording_without_a_summary_loops_at_its_own_frame_period_not_fps(tmp_path, how):
-    """A 25 fps take whose summary does not give its frame period (cut off before it, or
-    written without statistics) looped at the config's fps: each pass began a 10 fps period
-    after the last frame, a 60 ms hole. The period is now the first pass's frames' spacing."""
+def test_a_recording_without_a_summary_has_no_length_and_loops_at_the_configured_rate(tmp_path, how):
+    """A take whose summary does not give its frame period (cut off before it, or written
+    without statistics) announces no length and wraps one ``fps`` period after its last
+    frame (as a live take cut off does: see the sparse-grid test above), the frames of each
+    pass at their recorded spacing."""
     from mocapd.drivers.cameras.mcap_replay import McapCamera
 
     path = _small_take(tmp_path / "t.mcap", 3, use_statistics=how == "cut")
@@ -1277,8 +1278,9 @@ def test_a_recording_without_a_summary_loops_at_its_own_frame_period_not_fps(tmp
     cfg = CameraConfig(name="A", kind="mcap", path=str(path), realtime=False, loop=True, fps=10)
     assert McapCamera(cfg).span_ns() is None  # (asked before the open, as a rig's timeline may)
     with open_camera(cfg) as cam:
-        pts = [cam.read(1.0).meta["pts_ns"] for _ in range(7)]
-    assert pts == [i * 40_000_000 for i in range(7)]
+        pts = [cam.read(1.0).meta["pts_ns"] // 1_000_000 for _ in range(7)]
+        assert (cam.incomplete is not None) == (how == "cut")
+    assert pts == [0, 40, 80, 180, 220, 260, 360]
 
 
 def test_a_recordings_length_is_its_summarys_and_a_one_frame_one_loops_at_the_configured_rate(tmp_path):
