@@ -307,3 +307,87 @@ def test_an_oak_lost_as_its_pipeline_starts_is_retried(oak_world, monkeypatch):
         assert len(read_frames(cam, 5, timeout_s=10.0)) == 5
         assert len(calls) == 2 and cam.stats.open_attempts == 2 and oak_world.pipelines_started == 1
         assert "pipeline did not start: X_LINK_DEVICE_NOT_FOUND" in cam.stats.last_error
+
+
+class _ThrowingCapture:
+    """A cv2.VideoCapture whose backend throws (as OpenCV's do on a device that went away)."""
+
+    def __init__(self, *a, opened=True):
+        self.released = False
+        self._opened = opened
+
+    def isOpened(self):
+        return self._opened
+
+    def read(self):
+        raise __import__("cv2").error("lost")
+
+    def retrieve(self):
+        raise __import__("cv2").error("lost")
+
+    def grab(self):
+        raise __import__("cv2").error("lost")
+
+    def release(self):
+        self.released = True
+
+
+def test_a_capture_whose_backend_throws_is_a_device_io_error_not_a_cv2_error():
+    """A read the backend throws on is a DeviceIOError naming the device (the camera reconnects
+    on it), not a cv2.error out of the camera thread; a grab that throws is the end."""
+    from mocapd.daemon.errors import DeviceIOError
+    from mocapd.drivers.cameras.cv2_capture import Capture
+
+    cap = Capture(_ThrowingCapture(), "v4l2 3")
+    with pytest.raises(DeviceIOError, match="v4l2 3: read failed: .*lost"):
+        cap.read()
+    with pytest.raises(DeviceIOError, match="v4l2 3: retrieve failed: .*lost"):
+        cap.retrieve()
+    assert cap.grab() is False
+
+
+def test_a_device_that_throws_or_stays_closed_at_open_is_not_available_and_released(monkeypatch):
+    import cv2
+
+    from mocapd.drivers.cameras import cv2_capture
+
+    monkeypatch.setattr(cv2_capture, "device_present", lambda d: True)
+    monkeypatch.setenv("OPENCV_VIDEOIO_V4L_SELECT_TIMEOUT", "2")
+
+    def throws(*a):
+        raise cv2.error("VIDIOC_REQBUFS: Device or resource busy")
+
+    monkeypatch.setattr(cv2_capture, "VideoCapture", throws)
+    kw = dict(width=160, height=120, fps=30, fourcc="MJPG", read_timeout_s=1.0)
+    with pytest.raises(DeviceNotAvailable, match="v4l2 0: .*Device or resource busy"):
+        cv2_capture.open_device("0", **kw)
+    made = []
+    monkeypatch.setattr(cv2_capture, "VideoCapture",
+                        lambda *a: made.append(_ThrowingCapture(opened=False)) or made[-1])
+    with pytest.raises(DeviceNotAvailable, match="v4l2 /dev/video7: cannot open"):
+        cv2_capture.open_device("/dev/video7", **kw)
+    assert made[0].released
+
+
+def test_a_missing_device_is_named_when_the_device_list_cannot_be_read(monkeypatch):
+    from mocapd.drivers.cameras import cv2_capture
+
+    def unreadable():
+        raise PermissionError(13, "Permission denied", "/dev/v4l/by-id")
+
+    monkeypatch.setattr(cv2_capture, "device_present", lambda d: False)
+    monkeypatch.setattr(cv2_capture, "list_devices", unreadable)
+    with pytest.raises(DeviceNotAvailable, match=r"v4l2 2: no such device \(/dev/video2; no video device is present"):
+        cv2_capture.open_device(2, width=160, height=120, fps=30, fourcc="MJPG", read_timeout_s=1.0)
+
+
+@pytest.mark.parametrize(("env", "want"), [("3", 3.0), ("0", 1.0), ("soon", 10.0), (None, 10.0)])
+def test_the_select_timeout_in_effect_is_the_environments_else_opencvs_default(monkeypatch, env, want):
+    from mocapd.drivers.cameras import cv2_capture
+
+    monkeypatch.setenv(cv2_capture.V4L_SELECT_TIMEOUT_ENV, "x")
+    if env is None:
+        monkeypatch.delenv(cv2_capture.V4L_SELECT_TIMEOUT_ENV)
+    else:
+        monkeypatch.setenv(cv2_capture.V4L_SELECT_TIMEOUT_ENV, env)
+    assert cv2_capture.select_timeout_in_effect() == want
