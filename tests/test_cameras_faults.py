@@ -391,3 +391,15 @@ def test_the_select_timeout_in_effect_is_the_environments_else_opencvs_default(m
     else:
         monkeypatch.setenv(cv2_capture.V4L_SELECT_TIMEOUT_ENV, env)
     assert cv2_capture.select_timeout_in_effect() == want
+
+
+def test_an_oak_calibration_of_an_odd_coefficient_count_is_padded_to_opencvs_14(oak_world):
+    """The device calibration may hold a coefficient count OpenCV takes no model of (6 here):
+    it is padded with zeros to the 14 of the rational + tilt model, the coefficients kept."""
+    import numpy as np
+
+    oak_world.dist = [-0.1, 0.02, 0.001, -0.001, 0.003, 0.0004]
+    with open_camera(cfg("oak", width=160, height=120)) as cam:
+        f = cam.read(2.0)
+    assert f is not None and f.camera_model.dist.shape == (14,)
+    assert np.allclose(f.camera_model.dist, oak_world.dist + [0.0] * 8)
