@@ -175,8 +175,16 @@ def test_cli_unwritable_output_folder_is_an_error_not_a_traceback(tmp_path, scen
     assert "Traceback" not in r.stderr and str(blocker / "out") in r.stderr and "output folder" in r.stderr
 
 
-@pytest.mark.parametrize("damage", ["truncate", "empty", "garbage"])
+@pytest.mark.parametrize("damage", ["truncate", "empty", "garbage", "foreign", "wrong_shape", "missing_part"])
 def test_corrupt_checkpoint_is_reported_and_the_job_restarts_afresh(tmp_path, scene_file, damage, caplog):
+    """A checkpoint the job cannot resume (it does not load; a torch file that is not mocapd's;
+    one of the right kind whose tensors do not fit the model or whose state dict lacks a part,
+    found after the networks were restored) costs the steps it held, not the job: kept aside
+    as checkpoint.pt.corrupt, named in the log, and the job run again from a fresh start."""
+    import io
+
+    import torch
+
     from mocapd.fitting.anerf.job import run_job
 
     cfg = refine_cfg(tmp_path)
@@ -185,7 +193,19 @@ def test_corrupt_checkpoint_is_reported_and_the_job_restarts_afresh(tmp_path, sc
     assert run_job(scene_file, out, cfg, overrides=TINY, show_progress=False, stop_at=4)["finished"] is False
     ck = out / "checkpoint.pt"
     b = ck.read_bytes()
-    bad = {"truncate": b[: len(b) // 2], "empty": b"", "garbage": b"garbage\n"}[damage]
+    bad = {"truncate": b[: len(b) // 2], "empty": b"", "garbage": b"garbage\n"}.get(damage)
+    if bad is None:
+        st = torch.load(ck, weights_only=True)
+        if damage == "foreign":
+            st = {"model": st["coarse"]}
+        elif damage == "wrong_shape":  # (as another version's network, or another arch, would have)
+            k = next(iter(st["coarse"]))
+            st["coarse"][k] = torch.zeros(st["coarse"][k].shape[0] + 1, *st["coarse"][k].shape[1:])
+        else:  # the networks, codes and poses restore, then a part is missing
+            del st["opt_pose"]
+        buf = io.BytesIO()
+        torch.save(st, buf)
+        bad = buf.getvalue()
     ck.write_bytes(bad)
     with caplog.at_level(logging.WARNING):
         res = run_job(scene_file, out, cfg, overrides=TINY, show_progress=False)

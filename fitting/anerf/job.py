@@ -2,8 +2,9 @@
 
 ``run_job(input, out_dir, cfg)`` builds the :class:`RefineScene` from the
 recording (frames of every camera matched to the realtime ``/pose``, masks,
-calibration, background), trains (resuming a checkpoint in ``out_dir``), and
-writes, atomically:
+calibration, background), trains (resuming a checkpoint in ``out_dir``; one that cannot
+be resumed is set aside as ``checkpoint.pt.corrupt``, named in the log, and the job starts
+afresh), and writes, atomically:
 
 - ``<stem>.refined.mcap`` — a copy of the recording, record for record, plus the
   refined poses on ``/pose_refined`` (each frame keeps its own betas and scale) and a

@@ -15,6 +15,7 @@ body's errors.
 
 from __future__ import annotations
 
+import copy
 import functools
 import json
 import logging
@@ -441,9 +442,12 @@ class ANeRFTrainer:
                     self.ckpt_path, why, kept)
 
     def load_checkpoint(self) -> bool:
-        """Resume from out_dir/checkpoint.pt if there is one; True if resumed. A damaged
-        checkpoint, or one of another scene, is set aside (checkpoint.pt.corrupt) and
-        the job starts afresh; one made with other settings is left alone."""
+        """Resume from out_dir/checkpoint.pt if there is one; True if resumed. A checkpoint
+        that cannot be resumed (it does not load, is not mocapd's, was made for another scene,
+        or does not restore into this job's model: tensors of other shapes, a damaged state
+        dict) is set aside as checkpoint.pt.corrupt, named in the log, and the job starts
+        afresh (the same run as one with no checkpoint); one made with other settings is left
+        alone (and not resumed)."""
         if not self.ckpt_path.exists():
             return False
         try:
@@ -464,10 +468,18 @@ class ANeRFTrainer:
         if (key is not None and key != self._scene_key) or not shapes_ok:
             self._set_aside(f"made for a scene of {key or 'other shapes'}, this job's is {self._scene_key}")
             return False
+        fresh = copy.deepcopy(self.state_dict())  # (a restore that stops halfway is undone with it)
         try:
             self._restore(st)
-        except (KeyError, RuntimeError, ValueError, TypeError) as e:
-            raise RuntimeError(f"checkpoint {self.ckpt_path} does not restore: {e}") from e
+        except torch.OutOfMemoryError:  # the device's fault, not the checkpoint's: it is kept as it is
+            raise
+        except (KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError) as e:
+            # its tensors do not fit this job's model, or its state dict is damaged: like a file
+            # that does not load, set aside, and the job starts over from the state of a fresh start
+            self._restore(fresh)
+            why = " ".join(str(e).split())
+            self._set_aside(f"does not restore: {type(e).__name__}: {why[:300] + ('…' if len(why) > 300 else '')}")
+            return False
         log.info("resumed %s at step %d", self.ckpt_path, self.step)
         return True
 
