@@ -204,6 +204,35 @@ def test_the_output_never_replaces_a_file_that_is_there(tmp_path, capsys, existi
     assert cli_main(["record", "-c", str(cfg), "-o", str(empty), "--frames", "2"]) == 0
 
 
+def test_takes_begun_in_the_same_second_get_their_own_files(tmp_path, capsys, monkeypatch):
+    """Without -o the take is named by the second it begins: a second run in that second (or
+    a name already there, a clock set back) took the same name and truncated the earlier take."""
+    import datetime as dt
+
+    import mocapd.daemon.cli_record as cli_record
+
+    class Frozen(dt.datetime):
+        @classmethod
+        def now(cls, tz=None):
+            return cls(2026, 1, 2, 3, 4, 5)
+
+    monkeypatch.setattr(cli_record, "datetime", Frozen)
+    cfg = write_config(tmp_path, '\n[recording]\ndir = "takes"\n')
+    takes = tmp_path / "takes"
+    assert cli_main(["record", "-c", str(cfg), "--frames", "2"]) == 0
+    first = takes / "20260102-030405.mcap"
+    before = first.read_bytes()
+    assert cli_main(["record", "-c", str(cfg), "--frames", "3"]) == 0
+    assert cli_main(["record", "-c", str(cfg), "--frames", "4"]) == 0
+    assert sorted(p.name for p in takes.iterdir()) == ["20260102-030405-1.mcap", "20260102-030405-2.mcap",
+                                                       "20260102-030405.mcap"]
+    assert first.read_bytes() == before
+    for name, n in (("20260102-030405-1.mcap", 3), ("20260102-030405-2.mcap", 4)):
+        assert {k: len(v) for k, v in read_recording(takes / name).frames.items()} == {"left": n, "right": n}
+    out = capsys.readouterr().out  # each run names the file it wrote
+    assert all(str(takes / name) in out for name in ("20260102-030405-1.mcap", "20260102-030405-2.mcap"))
+
+
 @pytest.mark.parametrize("where", ["under_a_file", "a_file"])
 def test_a_recording_dir_it_cannot_write_is_named_by_its_config_line(tmp_path, capsys, where):
     """Without -o the take goes to recording.dir, which load_config checks only when the daemon
