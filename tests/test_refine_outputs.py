@@ -288,3 +288,50 @@ def test_the_refined_amass_take_is_of_the_refine_bodys_gender(tmp_path, toy_body
     assert str(np.load(res["files"]["amass"])["gender"]) == "female"
     # and its body's name, as the realtime amass output's (replay --poses: whose shape space its betas are in)
     assert str(np.load(res["files"]["amass"])["body"]) == body.name
+
+
+@pytest.mark.parametrize("err", ["EIO", "ENOSPC"])
+def test_a_refined_mcap_copy_that_fails_leaves_no_partial_file_and_keeps_the_last_one(tmp_path, toy_body,
+                                                                                    monkeypatch, err):
+    """The copy of the recording fails part way (a write error; a full disk): no partial
+    take.refined.mcap.tmp is left, the job's earlier take.refined.mcap is as it was, and the
+    error names the file; a full disk is a storage fault (the worker leaves the job queued) that
+    says the checkpoint is kept, any other error is the job's own (it fails, not retried forever)."""
+    import errno
+    import os
+
+    import mcap.writer
+    from test_refine_qa_inputs import make_recording
+
+    from mocapd.daemon.errors import RecordingError
+    from mocapd.fitting.anerf.job import run_job
+
+    rec = make_recording(tmp_path / "take.mcap", toy_body)
+    out = tmp_path / "out"
+    cfg = refine_cfg(tmp_path)
+    dst = Path(run_job(rec, out, cfg, overrides=TINY, body=toy_body, show_progress=False)["files"]["mcap"])
+    before = dst.read_bytes()
+    real_add = mcap.writer.Writer.add_message
+    code = getattr(errno, err)
+    calls = []
+
+    def failing_add(self, *a, **k):  # only the copy's writer; the refined poses' scratch writes on
+        if self._Writer__stream.name.endswith(".refined.mcap.tmp") and len(calls) >= 3:
+            raise OSError(code, os.strerror(code))
+        calls.append(1)
+        return real_add(self, *a, **k)
+
+    monkeypatch.setattr(mcap.writer.Writer, "add_message", failing_add)
+    with pytest.raises(RecordingError) as e:  # (training finished: the rerun only writes the outputs)
+        run_job(rec, out, cfg, overrides=TINY, body=toy_body, show_progress=False)
+    msg = str(e.value)
+    assert os.strerror(code) in msg, msg
+    assert not list(out.glob("*.tmp")) and not list(out.glob(".*.work")), sorted(p.name for p in out.iterdir())
+    assert dst.read_bytes() == before and (out / "checkpoint.pt").exists()
+    if err == "ENOSPC":
+        assert getattr(e.value, "storage_fault", False) and "checkpoint is kept" in msg and str(out) in msg, msg
+    else:
+        assert not getattr(e.value, "storage_fault", False) and str(dst) in msg, msg
+    monkeypatch.setattr(mcap.writer.Writer, "add_message", real_add)
+    res = run_job(rec, out, cfg, overrides=TINY, body=toy_body, show_progress=False)
+    assert res["finished"] and Path(res["files"]["mcap"]).read_bytes() != b""
