@@ -26,9 +26,11 @@ scene_file = scene_file_fixture(n_frames=3, n_cameras=2, size_wh=(20, 20))
 
 
 def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1_offset_ns: int = 0,
-                   bad: dict | None = None, calibrated=("cam0", "cam1"), garble=frozenset()) -> Path:
+                   bad: dict | None = None, calibrated=("cam0", "cam1"), garble=frozenset(),
+                   frames: bool = True, frames_offset_ns: int = 0) -> Path:
     """A small MCAP recording as the realtime path writes it: calibration (of the
-    ``calibrated`` cameras), frames of two cameras, realtime poses (those of ``body``);
+    ``calibrated`` cameras), frames of two cameras (``frames_offset_ns`` after their poses,
+    cam1's ``cam1_offset_ns`` more), realtime poses (those of ``body``);
     ``garble``: (topic, seq) of the messages written as bytes that are not JSON."""
     from mocapd.drivers.frame import Frame
     from mocapd.drivers.recording import McapRecorder
@@ -42,9 +44,10 @@ def make_recording(path: Path, body, n_frames: int = 3, poses: bool = True, cam1
         rec.write_calibration({c.name: c for c in scene.cameras if c.name in calibrated}, timestamp_ns=0)
         for f in range(n_frames):
             ts = int(scene.timestamps_ns[f])
-            for c, cam in enumerate(scene.cameras):
+            for c, cam in enumerate(scene.cameras if frames else []):
                 rec.write_frame(Frame(cam.name, np.ascontiguousarray(scene.images[f, c][..., ::-1]),
-                                      ts + (cam1_offset_ns if c == 1 else 0), seq=f, camera_model=cam))
+                                      ts + frames_offset_ns + (cam1_offset_ns if c == 1 else 0), seq=f,
+                                      camera_model=cam))
             if poses:
                 aa, tr = scene.pose_aa[f].reshape(72), scene.trans[f]
                 pose = BodyPose(ts, aa.reshape(24, 3), np.zeros(10), tr, 1.0, body.joints(aa, None, tr[None])[0],
@@ -301,6 +304,51 @@ def test_only_the_frames_the_poses_use_are_decoded(tmp_path, toy_body, monkeypat
     assert np.array_equal(sc.images, full.images[:2]) and np.array_equal(sc.masks, full.masks[:2])
 
 
+def test_stride_keeps_every_nth_pose_and_max_frames_counts_the_kept_ones(tmp_path, toy_body):
+    """(bench/anerf.py's stride on a long take): stride 2 of 6 poses is poses 0, 2, 4, each with
+    its own frames; max_frames 2 with it is poses 0 and 2, not 0 and 1."""
+    from mocapd.fitting.anerf.job import scene_from_recording
+
+    rec = make_recording(tmp_path / "six.mcap", toy_body, n_frames=6)
+    full = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body)
+    every2 = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body, stride=2)
+    assert every2.meta["seqs"] == [0, 2, 4] and np.array_equal(every2.timestamps_ns, full.timestamps_ns[::2])
+    assert np.array_equal(every2.images, full.images[::2]) and np.array_equal(every2.pose_aa, full.pose_aa[::2])
+    two = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body, stride=2, max_frames=2)
+    assert two.meta["seqs"] == [0, 2] and np.array_equal(two.images, full.images[[0, 2]])
+
+
+def test_poses_in_a_cameras_frame_are_refined_in_that_view_alone(tmp_path, toy_body):
+    """Poses fitted in camera cam0's frame (a single-view rig): cam1's frames cannot be
+    rendered from them and are left out; cam0 is the scene's camera, at the origin."""
+    from mocapd.fitting.anerf.job import scene_from_recording
+
+    rec = make_recording(tmp_path / "cam0.mcap", toy_body, bad={f: {"frame": "camera:cam0"} for f in range(3)})
+    sc = scene_from_recording(rec, refine_cfg(tmp_path), max_side=24, body=toy_body)
+    assert [c.name for c in sc.cameras] == ["cam0"] and sc.meta["frame"] == "camera:cam0"
+    np.testing.assert_array_equal(sc.cameras[0].R, np.eye(3))
+    np.testing.assert_array_equal(sc.cameras[0].t, np.zeros(3))
+    assert sc.images.shape[1] == 1 and sc.valid.all()
+
+
+def test_a_scene_with_no_person_pixels_is_named_and_leaves_no_folder(tmp_path):
+    """Masks empty in every frame and view: nothing to sample; the job fails naming why (no
+    training on nothing) and leaves no output folder of its own behind."""
+    from mocapd.fitting.anerf.job import run_job
+    from mocapd.fitting.anerf.scene import RefineScene
+    from mocapd.fitting.anerf.toy import make_toy_scene
+
+    scene, _, _ = make_toy_scene(n_frames=2, n_cameras=2, size_wh=(16, 16))
+    empty = dataclasses.replace(scene, masks=np.zeros_like(scene.masks))
+    path = tmp_path / "empty_masks.npz"
+    empty.save(path)
+    assert not RefineScene.load(path).masks.any()
+    out = tmp_path / "out"
+    with pytest.raises(RecordingError, match="no person pixels in any frame"):
+        run_job(path, out, refine_cfg(tmp_path), overrides=TINY, show_progress=False)
+    assert not out.exists()
+
+
 def test_two_runs_in_one_output_folder_are_refused(tmp_path, scene_file):
     """`mocapd refine X --out D` started twice: the second must not write D's checkpoint too."""
     import fcntl
@@ -317,7 +365,8 @@ def test_two_runs_in_one_output_folder_are_refused(tmp_path, scene_file):
     assert run_job(scene_file, out, refine_cfg(tmp_path), overrides=TINY, show_progress=False)["finished"]
 
 
-@pytest.mark.parametrize("case", ["missing", "not_mcap", "empty", "no_poses"])
+@pytest.mark.parametrize("case", ["missing", "not_mcap", "empty", "no_poses", "no_frames", "no_frame_near",
+                                  "another_cameras_frame"])
 def test_a_bad_recording_is_named_with_what_is_wrong(tmp_path, toy_body, case):
     from mocapd.fitting.anerf.job import run_job
 
@@ -328,10 +377,18 @@ def test_a_bad_recording_is_named_with_what_is_wrong(tmp_path, toy_body, case):
         path.write_bytes(b"")
     elif case == "no_poses":
         make_recording(path, toy_body, poses=False)
+    elif case == "no_frames":  # poses, no camera image
+        make_recording(path, toy_body, frames=False)
+    elif case == "no_frame_near":  # every view's clock a second off its poses'
+        make_recording(path, toy_body, frames_offset_ns=1_000_000_000)
+    elif case == "another_cameras_frame":  # poses in the frame of a camera the recording has not
+        make_recording(path, toy_body, bad={f: {"frame": "camera:cam7"} for f in range(3)})
     with pytest.raises(RecordingError) as e:
         run_job(path, tmp_path / "out", refine_cfg(tmp_path), overrides=TINY, body=toy_body, show_progress=False)
     what = {"missing": "No such file", "not_mcap": "not an MCAP file", "empty": "not an MCAP file",
-            "no_poses": "no poses on /pose"}[case]
+            "no_poses": "no poses on /pose", "no_frames": "no camera frames",
+            "no_frame_near": "no frame matches a pose within 20.0 ms",
+            "another_cameras_frame": "poses are in camera:cam7, which no camera matches"}[case]
     assert str(path) in str(e.value) and what in str(e.value)
 
 
