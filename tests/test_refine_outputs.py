@@ -335,3 +335,20 @@ def test_a_refined_mcap_copy_that_fails_leaves_no_partial_file_and_keeps_the_las
     monkeypatch.setattr(mcap.writer.Writer, "add_message", real_add)
     res = run_job(rec, out, cfg, overrides=TINY, body=toy_body, show_progress=False)
     assert res["finished"] and Path(res["files"]["mcap"]).read_bytes() != b""
+
+
+def test_outputs_of_no_finite_pose_leave_no_stale_take_named_as_this_jobs(tmp_path):
+    """Refined poses that are all NaN (a run that diverged) make no AMASS take and no BVH: an
+    earlier run's take.refined.npz / .bvh in the folder are removed, not reported as this job's."""
+    from mocapd.fitting.anerf.job import write_outputs
+    from mocapd.fitting.types import BodyPose
+
+    nan = np.full((24, 3), np.nan)
+    poses = [BodyPose(i * 33_000_000, nan, np.zeros(10), np.full(3, np.nan), 1.0, nan, np.full((26, 3), np.nan),
+                      seq=i) for i in range(3)]
+    for name in ("take.refined.npz", "take.refined.bvh"):
+        (tmp_path / name).write_bytes(b"an earlier run's")
+    files = write_outputs(tmp_path, "take", poses, None, 30.0)
+    assert files == {}
+    assert not (tmp_path / "take.refined.npz").exists() and not (tmp_path / "take.refined.bvh").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # (no scratch left either)
