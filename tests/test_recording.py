@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -811,6 +812,21 @@ def test_a_recording_where_no_file_can_be_made_is_a_recording_error(tmp_path):
         McapRecorder(tmp_path / "takes" / "a.mcap")
 
 
+@contextlib.contextmanager
+def _disk_full(writer, method: str):
+    """``writer.<method>`` raises ENOSPC inside the block (the disk is full), as before after it."""
+    real = getattr(writer, method)
+
+    def full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    setattr(writer, method, full)
+    try:
+        yield
+    finally:
+        setattr(writer, method, real)
+
+
 def test_a_disk_that_refuses_a_message_is_a_recording_error_and_the_recording_goes_on(
     tmp_path, frames
 ):
@@ -819,15 +835,8 @@ def test_a_disk_that_refuses_a_message_is_a_recording_error_and_the_recording_go
     path = tmp_path / "r.mcap"
     rec = McapRecorder(path)
     rec.write_frame(frames[0])
-    real = rec._w.add_message
-
-    def full(*a, **k):
-        raise OSError(28, "No space left on device")
-
-    rec._w.add_message = full
-    with pytest.raises(RecordingError, match=rf"writing {path}: .*No space left on device"):
+    with _disk_full(rec._w, "add_message"), pytest.raises(RecordingError, match=rf"writing {path}: .*No space left"):
         rec.write_frame(frames[1])
-    rec._w.add_message = real
     for f in frames[2:]:
         rec.write_frame(f)
     rec.close()
@@ -878,15 +887,8 @@ def test_a_disk_that_refuses_the_start_record_is_a_recording_error_and_the_file_
     file keeps its start and the frames written once there is room again."""
     path = tmp_path / "r.mcap"
     rec = McapRecorder(path)
-    real = rec._w.add_metadata
-
-    def full(*a, **k):
-        raise OSError(28, "No space left on device")
-
-    rec._w.add_metadata = full
-    with pytest.raises(RecordingError, match=rf"writing {path}: .*No space left on device"):
+    with _disk_full(rec._w, "add_metadata"), pytest.raises(RecordingError, match=rf"writing {path}: .*No space left"):
         rec.write_frame(frames[0])
-    rec._w.add_metadata = real
     for f in frames[1:]:
         rec.write_frame(f)
     rec.close()
