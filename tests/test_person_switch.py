@@ -205,6 +205,33 @@ def test_next_with_nobody_followed_says_there_is_nothing_to_switch_from():
     assert "nobody is followed" in st["person"]["last"]["message"] and world.asks == []
 
 
+def test_a_fault_in_the_person_check_costs_its_set_alone_and_the_next_it_took_is_still_answered(
+        monkeypatch, caplog):
+    """The association fails in the set that takes a "next" (set 10): the fault is logged,
+    that set still reaches the fit with its views as they were (all on A), and the request,
+    taken before the fault, goes on: the views look elsewhere at the next set and the rig
+    switches to B, so `mocapd person` gets its answer."""
+    world = World([A, B], {"cam0": 1, "cam1": 1, "cam2": 0, "cam3": 0}, {10: "next"})
+    real = association.choose_views
+
+    def choose_views(*a, **kw):
+        if world.pipe._person_set_ns == 10 * 20_000_000:
+            raise RuntimeError("association broke")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(association, "choose_views", choose_views)
+    monkeypatch.setattr(pipeline_mod, "_errors", {})
+    with caplog.at_level("ERROR", logger="mocapd.daemon.pipeline"):
+        res, st = run(world, 30)
+    faults = [r for r in caplog.records if r.getMessage().startswith("person check failed")]
+    assert len(faults) == 1 and "association broke" in faults[0].getMessage()
+    assert all(near(r, A) for r in res[1:12]), [pelvis(r) for r in res[:12]]
+    assert all(near(r, B) for r in res[13:]), [pelvis(r) for r in res[10:]]
+    p = st["person"]
+    assert p["last"]["id"] == world.replies[10]["id"] and p["last"]["result"] == "switched", p["last"]
+    assert p["pending"] is None and p["switches"] == 1
+
+
 def _person_check_rig(people=(A,)):
     """A calibrated 4-view rig seeing ``people``, its detectors prepared, and ``check(ts, seq,
     loop_pass=None)``: one set of every view through the loop note (with a ``loop_pass``, as
