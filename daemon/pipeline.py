@@ -1073,6 +1073,7 @@ class Pipeline:
         # "reacquire" waiting for its set {"id", "was" (3,) | None}; the last request's outcome
         self._person_switch: dict | None = None
         self._person_reacquire: dict | None = None
+        self._restart_due: list[str] | None = None  # the views a reacquire restarts after this set
         self._person_last: dict | None = None
         self._person_switches = 0
         self._person_sets = 0  # sets the person check ran on (two or more calibrated views)
@@ -1626,6 +1627,10 @@ class Pipeline:
                         views = self._check_person(views)
                     except Exception as e:  # a stage fault never ends the daemon: the set goes on as it is
                         _stage_error("person check", e)
+                        try:  # a reacquire taken before the fault: its views start afresh all the same
+                            self._restart_views()
+                        except Exception as err:
+                            _stage_error("person check", err)
                     self._fusion_box.put((seq, views, self._person_epoch))
         except Closed:
             pass
@@ -1678,6 +1683,8 @@ class Pipeline:
         if self._rig_aim is None:
             self._rig_aim = assoc.aim_point(list(self.calibration.values()))
         reacquire = self._person_take(target, ts)  # True: the views start afresh after this set
+        if reacquire:
+            self._restart_due = names
         sw = self._person_switch  # a "next" in progress
         # how far the person followed may have gone since last seen: also past lost_after_s (a
         # rig's sparse sets), where a "next" took the one person of the demo, moved 0.44 m, for
@@ -1752,13 +1759,22 @@ class Pipeline:
                 roi = assoc.region_in_view(cams[n], body, v.frame.size_wh)
                 if roi is not None:
                     redirect(roi)
-        if reacquire:  # every view picks its person by the start rule on its next frame, the rig too
-            for n in names:
-                restart = getattr(self.workers[n].detector, "restart", None) if n in self.workers else None
-                if restart is not None:
-                    restart()
-            self._rig_person, self._rig_views, self._rig_wrapped = None, (), False
+        self._restart_views()
         return out
+
+    def _restart_views(self) -> None:
+        """After the set that took a reacquire (:meth:`_person_take`), also one whose person check
+        failed after taking it: every view of it picks its person by the start rule on its next
+        frame, the rig too. Before, a fault in that set skipped the restart: the views stayed on
+        whom they followed and the request was answered "the same person as before"."""
+        names, self._restart_due = self._restart_due, None
+        if names is None:
+            return
+        for n in names:
+            restart = getattr(self.workers[n].detector, "restart", None) if n in self.workers else None
+            if restart is not None:
+                restart()
+        self._rig_person, self._rig_views, self._rig_wrapped = None, (), False
 
     def _note_loop(self, views: dict[str, _View]) -> None:
         """A looping file source that started its file again (``loop_pass`` in its frames'

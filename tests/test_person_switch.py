@@ -232,6 +232,29 @@ def test_a_fault_in_the_person_check_costs_its_set_alone_and_the_next_it_took_is
     assert p["pending"] is None and p["switches"] == 1
 
 
+def test_a_reacquire_taken_in_a_set_whose_person_check_fails_still_starts_the_views_afresh(monkeypatch):
+    """As the first test (the rig on B after "next"), the person check failing in the set that
+    takes the "reacquire" (set 25): the views still start afresh after that set and the rig
+    takes A by the start rule. Before, the fault skipped the views' restart: they stayed on B
+    and the request was answered "the same person as before", a reacquire never done."""
+    world = World([A, B], {"cam0": 1, "cam1": 1, "cam2": 0, "cam3": 0}, {10: "next", 25: "reacquire"})
+    real = association.choose_views
+
+    def choose_views(*a, **kw):
+        if world.pipe._person_set_ns == 25 * 20_000_000:
+            raise RuntimeError("association broke")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(association, "choose_views", choose_views)
+    res, st = run(world, 40)
+    assert all(near(r, B) for r in res[11:26]), [pelvis(r) for r in res[10:26]]
+    assert all(near(r, A) for r in res[27:]), [pelvis(r) for r in res[25:]]
+    assert {(c, s, what) for c, s, what in world.asks if s == 26} == {(c, 26, "restart") for c in NAMES}
+    p = st["person"]
+    assert p["last"]["id"] == world.replies[25]["id"] and p["last"]["result"] == "reacquired", p["last"]
+    assert "another person than before" in p["last"]["message"] and p["pending"] is None
+
+
 def _person_check_rig(people=(A,)):
     """A calibrated 4-view rig seeing ``people``, its detectors prepared, and ``check(ts, seq,
     loop_pass=None)``: one set of every view through the loop note (with a ``loop_pass``, as
