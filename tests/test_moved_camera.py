@@ -157,6 +157,45 @@ def test_a_view_someone_stood_in_front_of_rejoins_when_it_agrees_again(caplog):
     assert "camera cam2 rejoins the fusion" in caplog.text
 
 
+def test_a_fault_in_the_held_view_check_keeps_the_view_out_and_it_rejoins_after(monkeypatch, caplog):
+    """As above (cam2 blocked at frames 15-19), the held-view check failing in the three sets
+    where its picture is back (20-22): the fault is logged, those sets still reach the fit
+    with cam2 left out, and it rejoins after HELD_AGREE_SETS agreeing sets from set 23."""
+    from mocapd.calibration import consistency
+    from mocapd.daemon import pipeline as pipeline_mod
+
+    rng = np.random.default_rng(3)
+    other = CameraModel.from_fov("x", SIZE, 60.0).look_at([0.3, 1.2, 1.0], [0.0, 0.9, 0.0])
+    stranger = BODY + rng.normal(0, 0.2, BODY.shape)
+
+    class Blocked:
+        def project(self, pts):
+            return other.project(stranger)
+
+    def truth(calib, cam, seq):
+        return Blocked() if cam == "cam2" and 15 <= seq < 20 else calib[cam]
+
+    calls, real = [], consistency.view_disagreement_px
+
+    def disagreement(*a, **kw):
+        calls.append(1)
+        if len(calls) <= 3:
+            raise RuntimeError("disagreement broke")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(consistency, "view_disagreement_px", disagreement)
+    monkeypatch.setattr(pipeline_mod, "_errors", {})
+    with caplog.at_level("WARNING", logger="mocapd.daemon.pipeline"):
+        res, st, _ = run(3, truth, lambda cam, seq: B if cam == "cam2" and 15 <= seq < 20 else A)
+    faults = [r for r in caplog.records if r.getMessage().startswith("held-out views failed")]
+    assert len(faults) == 3 and all("disagreement broke" in r.getMessage() for r in faults)
+    back = 23 + HELD_AGREE_SETS - 1
+    used = ["cam2" in k.cameras for k in res]
+    assert len(res) == 40 and used == [True] * 15 + [False] * (back - 15) + [True] * (40 - back), used
+    assert st["held_out"] == {} and st["held_rejoins"] == 1
+    assert max(error_mm(k) for k in res) < 1.0
+
+
 def test_a_moved_view_whose_picture_looks_back_but_disagrees_stays_out():
     """cam2 cut at 15, its picture from 20 on like the one before again but its camera turned
     by 4 degrees (knocked and put back roughly): its keypoints disagree with the others', so it
