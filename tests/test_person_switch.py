@@ -299,6 +299,27 @@ def test_a_next_in_progress_ends_when_the_sets_clock_goes_back():
     assert p["followed"] == pytest.approx(A[HIP], abs=0.01)
 
 
+@pytest.mark.parametrize("late", ["deadline", "clock_back"])
+def test_a_reacquire_that_finds_nobody_is_answered_nobody(late):
+    """A reacquire after which no view finds anyone by the start rule: it stays pending while
+    PERSON_SWITCH_S of the sets' time runs (or until a set's clock goes back before it), then
+    it is answered "nobody", the rig following nobody, so `mocapd person` does not wait in vain."""
+    world, pipe, check = _person_check_rig()
+    t0, dt = 10_000_000_000, 20_000_000
+    check(t0, 0)
+    world.start = dict.fromkeys(NAMES)  # the start rule finds nobody
+    rid = pipe.request_person("reacquire")["id"]
+    check(t0 + dt, 1)  # taken: the views start afresh after it
+    n = int(pipeline_mod.PERSON_SWITCH_S * 1e9 / dt)
+    for i in range(2, n):
+        check(t0 + i * dt, i)
+        assert pipe.stats()["person"]["pending"] == "reacquire", i
+    check(t0 + (n + 2) * dt if late == "deadline" else dt, n)
+    p = pipe.stats()["person"]
+    assert p["pending"] is None and p["last"]["id"] == rid and p["last"]["result"] == "nobody", p["last"]
+    assert "no two views agree on anyone within" in p["last"]["message"] and p["followed"] is None
+
+
 def test_next_after_a_gap_longer_than_lost_after_s_avoids_the_person_last_followed():
     """A slow rig's sets can come further apart than filter.lost_after_s: the person was no
     longer "followed" at the set that took the request, and "next" said "nobody is followed"
