@@ -338,6 +338,54 @@ def test_next_after_a_gap_longer_than_lost_after_s_avoids_the_person_last_follow
     assert p["last"]["result"] == "switched" and p["followed"] == pytest.approx(B[HIP], abs=0.01)
 
 
+def _see(pipe, who):
+    """Each view's detector on ``who[camera]`` (an index into the world's people, None: nobody)
+    from its next frame, nothing it was asked before applied."""
+    for n, i in who.items():
+        d = pipe.workers[n].detector
+        d.who, d._given = i, None
+
+
+def test_the_person_followed_seen_by_one_view_alone_is_kept_in_that_view():
+    """The rig follows A; in the next set only cam0 sees A, cam1 sees B, cam2 and cam3 nobody:
+    no two views agree on anyone, so the view where A is (cam0) is kept and goes on into the
+    fusion, cam1's B is left out and cam1 pointed at A, and the rig still follows A in cam0."""
+    world, pipe, check = _person_check_rig((A, B))
+    t0 = 10_000_000_000
+    check(t0, 0)
+    _see(pipe, {"cam0": 0, "cam1": 1, "cam2": None, "cam3": None})
+    out = check(t0 + 20_000_000, 1)
+    assert out["cam0"].kp is not None and out["cam1"].kp is None
+    p = pipe.stats()
+    assert p["person"]["views"] == ["cam0"] and p["person"]["followed"] == pytest.approx(A[HIP], abs=0.01)
+    assert p["other_person"] == {"cam1": 1}
+    given = {n: pipe.workers[n].detector._given for n in NAMES}
+    assert given["cam0"] is None and {g[0] for n, g in given.items() if n != "cam0"} == {"redirect"}
+
+
+def test_during_a_next_a_view_on_someone_else_is_left_to_them_and_one_on_nobody_looks_elsewhere():
+    """A "next" in progress: a view that found B while no second view agrees is left out of
+    the set but not pointed back at A (it is where the switch may come from), nor are views on
+    nobody; at the next look (PERSON_LOOK_EVERY_S) those on nobody look elsewhere with A's."""
+    world, pipe, check = _person_check_rig((A, B))
+    t0, dt = 10_000_000_000, 20_000_000
+    check(t0, 0)
+    pipe.request_person("next")
+    check(t0 + dt, 1)  # taken; every view on A asked to look elsewhere
+    assert {pipe.workers[n].detector._given[0] for n in NAMES} == {"elsewhere"}
+    # (A in cam2 alone: a second view on A could agree with cam1's B as one person, two views of
+    # two people at the same height on this ring)
+    _see(pipe, {"cam0": None, "cam1": 1, "cam2": 0, "cam3": None})
+    out = check(t0 + 2 * dt, 2)  # not a look set
+    assert out["cam1"].kp is None and out["cam2"].kp is not None and pipe.stats()["person"]["pending"] == "next"
+    assert all(pipe.workers[n].detector._given is None for n in NAMES)  # cam1 left to B, the others as they are
+    assert pipe.stats()["person"]["views"] == ["cam2"]
+    _see(pipe, {"cam0": None, "cam1": None, "cam2": 0, "cam3": None})
+    check(t0 + dt + int(pipeline_mod.PERSON_LOOK_EVERY_S * 1e9), 3)  # the next look
+    assert {n: pipe.workers[n].detector._given[0] for n in NAMES} == dict.fromkeys(NAMES, "elsewhere")
+    assert pipe.stats()["person"]["pending"] == "next"
+
+
 def test_a_request_the_pipeline_cannot_take_is_refused_naming_why():
     comp = make_components(FakeRig(), [FakeSink()], FakeFitter(), rig())
     comp.association = association
