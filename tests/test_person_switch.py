@@ -726,6 +726,45 @@ def test_a_next_whose_person_the_looped_files_start_does_not_show_ends_nobody_no
     assert p["followed"] is None
 
 
+def test_a_later_request_drops_a_next_in_progress_saying_so_and_is_decided_itself(caplog):
+    """A "next" still looking (nobody else in view) when a "reacquire" comes: the log says the
+    "next" is dropped for it, only the reacquire is pending, and it is decided at the set after."""
+    world, pipe, check = _person_check_rig()
+    t0, dt = 10_000_000_000, 20_000_000
+    check(t0, 0)
+    first = pipe.request_person("next")["id"]
+    check(t0 + dt, 1)
+    assert pipe.stats()["person"]["pending"] == "next"
+    second = pipe.request_person("reacquire")["id"]
+    with caplog.at_level("INFO", logger="mocapd.daemon.pipeline"):
+        check(t0 + 2 * dt, 2)
+    assert f"person: request {first} dropped for request {second} (reacquire)" in caplog.text
+    assert pipe.stats()["person"]["pending"] == "reacquire"
+    check(t0 + 3 * dt, 3)
+    p = pipe.stats()["person"]
+    assert p["pending"] is None and p["last"]["id"] == second and p["last"]["result"] == "reacquired"
+    assert "the same person as before" in p["last"]["message"]
+
+
+def test_a_reacquire_in_progress_when_a_looped_file_starts_again_compares_with_nobody():
+    """A wrap between a reacquire's set and the set that decides it: the body is the file's,
+    where its first frames have it (here a metre away), not another person: the outcome says
+    "a person", not "another person than before", and the fit restarts once, for the wrap."""
+    A2 = body([1.0, 1.0, 0.3], 0)
+    world, pipe, check = _person_check_rig()
+    t0, dt = 10_000_000_000, 20_000_000
+    check(t0, 0, 0)
+    pipe.request_person("reacquire")
+    check(t0 + dt, 1, 0)
+    epoch = pipe._person_epoch
+    world.people = [A2]  # the file starts again
+    check(t0 + 2 * dt, 2, 1)
+    p = pipe.stats()["person"]
+    assert p["pending"] is None and p["last"]["result"] == "reacquired", p["last"]
+    assert p["last"]["message"].endswith(": a person") and p["followed"] == pytest.approx(A2[HIP], abs=0.01)
+    assert pipe._person_epoch == epoch + 1
+
+
 def test_mocapd_person_describes_each_state_the_daemon_reports():
     from mocapd.daemon.cli_person import describe
 
