@@ -196,6 +196,40 @@ def test_a_fault_in_the_held_view_check_keeps_the_view_out_and_it_rejoins_after(
     assert max(error_mm(k) for k in res) < 1.0
 
 
+def test_sets_without_the_held_view_are_not_counted_for_it(monkeypatch, caplog):
+    """As above (cam2 blocked at frames 15-19), cam2's frames 22 and 23 lost: those sets go on
+    without it, count neither for nor against its rejoining, and it rejoins after
+    HELD_AGREE_SETS agreeing sets of its own, two sets later."""
+    import daemon_fakes
+
+    rng = np.random.default_rng(3)
+    other = CameraModel.from_fov("x", SIZE, 60.0).look_at([0.3, 1.2, 1.0], [0.0, 0.9, 0.0])
+    stranger = BODY + rng.normal(0, 0.2, BODY.shape)
+
+    class Blocked:
+        def project(self, pts):
+            return other.project(stranger)
+
+    def truth(calib, cam, seq):
+        return Blocked() if cam == "cam2" and 15 <= seq < 20 else calib[cam]
+
+    read = daemon_fakes.FakeCamera.read
+
+    def lossy(cam, timeout):
+        if cam.name == "cam2" and cam.seq == 22:
+            cam.seq = 24
+        return read(cam, timeout)
+
+    monkeypatch.setattr(daemon_fakes.FakeCamera, "read", lossy)
+    with caplog.at_level("WARNING", logger="mocapd.daemon.pipeline"):
+        res, st, _ = run(3, truth, lambda cam, seq: B if cam == "cam2" and 15 <= seq < 20 else A, fps=20.0)
+    assert "held-out views" not in caplog.text
+    back = 20 + HELD_AGREE_SETS - 1 + 2
+    used = ["cam2" in k.cameras for k in res]
+    assert len(res) == 40 and used == [True] * 15 + [False] * (back - 15) + [True] * (40 - back), used
+    assert st["held_out"] == {} and st["held_rejoins"] == 1
+
+
 def test_a_moved_view_whose_picture_looks_back_but_disagrees_stays_out():
     """cam2 cut at 15, its picture from 20 on like the one before again but its camera turned
     by 4 degrees (knocked and put back roughly): its keypoints disagree with the others', so it
