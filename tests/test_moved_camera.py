@@ -132,10 +132,9 @@ def test_the_knocked_view_would_have_pulled_the_body():
     assert m.sum() > 20 and np.linalg.norm(xyz[m] - BODY[m], axis=1).mean() > 0.05
 
 
-def test_a_view_someone_stood_in_front_of_rejoins_when_it_agrees_again(caplog):
-    """cam2's picture cuts at frame 15 (someone right in front of it: another picture, its
-    keypoints somebody else's) and comes back at frame 20: it is held out from 15 and rejoins
-    after HELD_AGREE_SETS sets of its old picture with keypoints that agree, on its own."""
+def _cam2_blocked_15_to_19():
+    """Someone right in front of cam2 at frames 15-19: its picture another one, its keypoints
+    somebody else's (a stranger's body seen from elsewhere). -> (truth, who) for :func:`run`."""
     rng = np.random.default_rng(3)
     other = CameraModel.from_fov("x", SIZE, 60.0).look_at([0.3, 1.2, 1.0], [0.0, 0.9, 0.0])
     stranger = BODY + rng.normal(0, 0.2, BODY.shape)
@@ -147,8 +146,17 @@ def test_a_view_someone_stood_in_front_of_rejoins_when_it_agrees_again(caplog):
     def truth(calib, cam, seq):
         return Blocked() if cam == "cam2" and 15 <= seq < 20 else calib[cam]
 
+    return truth, lambda cam, seq: B if cam == "cam2" and 15 <= seq < 20 else A
+
+
+def test_a_view_someone_stood_in_front_of_rejoins_when_it_agrees_again(caplog):
+    """cam2's picture cuts at frame 15 (someone right in front of it: another picture, its
+    keypoints somebody else's) and comes back at frame 20: it is held out from 15 and rejoins
+    after HELD_AGREE_SETS sets of its old picture with keypoints that agree, on its own."""
+    truth, who = _cam2_blocked_15_to_19()
+
     with caplog.at_level("WARNING", logger="mocapd.daemon.pipeline"):
-        res, st, line = run(3, truth, lambda cam, seq: B if cam == "cam2" and 15 <= seq < 20 else A)
+        res, st, line = run(3, truth, who)
     back = 20 + HELD_AGREE_SETS - 1  # the set of its HELD_AGREE_SETS-th agreement
     used = ["cam2" in k.cameras for k in res]
     assert used == [True] * 15 + [False] * (back - 15) + [True] * (40 - back), used
@@ -164,16 +172,7 @@ def test_a_fault_in_the_held_view_check_keeps_the_view_out_and_it_rejoins_after(
     from mocapd.calibration import consistency
     from mocapd.daemon import pipeline as pipeline_mod
 
-    rng = np.random.default_rng(3)
-    other = CameraModel.from_fov("x", SIZE, 60.0).look_at([0.3, 1.2, 1.0], [0.0, 0.9, 0.0])
-    stranger = BODY + rng.normal(0, 0.2, BODY.shape)
-
-    class Blocked:
-        def project(self, pts):
-            return other.project(stranger)
-
-    def truth(calib, cam, seq):
-        return Blocked() if cam == "cam2" and 15 <= seq < 20 else calib[cam]
+    truth, who = _cam2_blocked_15_to_19()
 
     calls, real = [], consistency.view_disagreement_px
 
@@ -186,7 +185,7 @@ def test_a_fault_in_the_held_view_check_keeps_the_view_out_and_it_rejoins_after(
     monkeypatch.setattr(consistency, "view_disagreement_px", disagreement)
     monkeypatch.setattr(pipeline_mod, "_errors", {})
     with caplog.at_level("WARNING", logger="mocapd.daemon.pipeline"):
-        res, st, _ = run(3, truth, lambda cam, seq: B if cam == "cam2" and 15 <= seq < 20 else A)
+        res, st, _ = run(3, truth, who)
     faults = [r for r in caplog.records if r.getMessage().startswith("held-out views failed")]
     assert len(faults) == 3 and all("disagreement broke" in r.getMessage() for r in faults)
     back = 23 + HELD_AGREE_SETS - 1
@@ -202,16 +201,7 @@ def test_sets_without_the_held_view_are_not_counted_for_it(monkeypatch, caplog):
     HELD_AGREE_SETS agreeing sets of its own, two sets later."""
     import daemon_fakes
 
-    rng = np.random.default_rng(3)
-    other = CameraModel.from_fov("x", SIZE, 60.0).look_at([0.3, 1.2, 1.0], [0.0, 0.9, 0.0])
-    stranger = BODY + rng.normal(0, 0.2, BODY.shape)
-
-    class Blocked:
-        def project(self, pts):
-            return other.project(stranger)
-
-    def truth(calib, cam, seq):
-        return Blocked() if cam == "cam2" and 15 <= seq < 20 else calib[cam]
+    truth, who = _cam2_blocked_15_to_19()
 
     read = daemon_fakes.FakeCamera.read
 
@@ -222,7 +212,7 @@ def test_sets_without_the_held_view_are_not_counted_for_it(monkeypatch, caplog):
 
     monkeypatch.setattr(daemon_fakes.FakeCamera, "read", lossy)
     with caplog.at_level("WARNING", logger="mocapd.daemon.pipeline"):
-        res, st, _ = run(3, truth, lambda cam, seq: B if cam == "cam2" and 15 <= seq < 20 else A, fps=20.0)
+        res, st, _ = run(3, truth, who, fps=20.0)
     assert "held-out views" not in caplog.text
     back = 20 + HELD_AGREE_SETS - 1 + 2
     used = ["cam2" in k.cameras for k in res]
