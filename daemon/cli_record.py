@@ -30,7 +30,7 @@ def add_arguments(p) -> None:
 
     p.add_argument("-c", "--config", help="config TOML (default: the shipped default)")
     p.add_argument("-o", "--out", help="output .mcap (default: <recording.dir>/<date-time>.mcap; "
-                                        "<date-time>-1.mcap, -2 ... beside a take of the same second)")
+                                        "<date-time>-2.mcap, -3 ... beside a take of the same second)")
     p.add_argument("--camera", action="append", help="record only this camera (repeatable)")
     # (a plain float took --duration nan, which never stops; 0, -1 and --frames 0 recorded a frame)
     p.add_argument("--duration", type=number_arg(), help="stop after this many seconds")
@@ -198,12 +198,11 @@ def main(args) -> int:
         if (why := write_problem(folder)) is not None:
             raise _key_problem(cfg, ("recording", "dir"), f"cannot make or write folder {folder}: {why} "
                                                          "(mocapd record writes there without -o)")
-        out = folder / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap"
         # a take begun in the same second (two runs, a clock set back) is not overwritten:
-        # the next free numbered name beside it, as the daemon names its takes
-        stem, n = out.stem, 1
-        while out.exists() or out.is_symlink():
-            out, n = folder / f"{stem}-{n}.mcap", n + 1
+        # the next free numbered name beside it (-2, -3, ...), as the daemon names its takes
+        from mocapd.drivers.outputs.takes import take_path
+
+        out = take_path(folder / f"{datetime.now().strftime('%Y%m%d-%H%M%S')}.mcap")
     with _Stop() as st:
         s = record(cfg, out, cameras=args.camera, duration_s=args.duration, max_frames=args.frames,
                    calibration=not args.no_calibration, stop=st.event)

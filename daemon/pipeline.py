@@ -51,6 +51,7 @@ from mocapd.daemon.control import PERSON_ACTIONS
 from mocapd.daemon.errors import ConfigError, DeviceError, MocapError, RecordingError, fault_key
 from mocapd.daemon.mailbox import Closed, KeyedMailbox, Mailbox
 from mocapd.daemon.metrics import PipelineMetrics
+from mocapd.drivers.outputs.takes import take_path
 from mocapd.fitting import rotations as rot
 from mocapd.fitting.filters import CutDetector, JumpGate, OneEuroFilter, TrackingState, person_box
 from mocapd.fitting.types import (
@@ -1369,11 +1370,9 @@ class Pipeline:
         if path is None:
             d = self.cfg.resolve_path(self.cfg.recording.dir)
             d.mkdir(parents=True, exist_ok=True)
-            path = d / time.strftime("mocapd-%Y%m%d-%H%M%S.mcap")
-            # a take begun in the same second (a reload just after the start) is not overwritten
-            stem, n = path.stem, 1
-            while path.exists():
-                path, n = d / f"{stem}-{n}.mcap", n + 1
+            # a take begun in the same second (a reload just after the start) is not overwritten:
+            # it goes beside it (-2, -3, ...), as the file sinks' takes do
+            path = take_path(d / time.strftime("mocapd-%Y%m%d-%H%M%S.mcap"))
         path.parent.mkdir(parents=True, exist_ok=True)
         # a replay's frames carry the file's own time, from the rig's time 0: that is the
         # recording's start (the first message written was another camera's later frame as

@@ -224,13 +224,17 @@ def test_takes_begun_in_the_same_second_get_their_own_files(tmp_path, capsys, mo
     before = first.read_bytes()
     assert cli_main(["record", "-c", str(cfg), "--frames", "3"]) == 0
     assert cli_main(["record", "-c", str(cfg), "--frames", "4"]) == 0
-    assert sorted(p.name for p in takes.iterdir()) == ["20260102-030405-1.mcap", "20260102-030405-2.mcap",
+    assert sorted(p.name for p in takes.iterdir()) == ["20260102-030405-2.mcap", "20260102-030405-3.mcap",
                                                        "20260102-030405.mcap"]
     assert first.read_bytes() == before
-    for name, n in (("20260102-030405-1.mcap", 3), ("20260102-030405-2.mcap", 4)):
+    for name, n in (("20260102-030405-2.mcap", 3), ("20260102-030405-3.mcap", 4)):
         assert {k: len(v) for k, v in read_recording(takes / name).frames.items()} == {"left": n, "right": n}
     out = capsys.readouterr().out  # each run names the file it wrote
-    assert all(str(takes / name) in out for name in ("20260102-030405-1.mcap", "20260102-030405-2.mcap"))
+    assert all(str(takes / name) in out for name in ("20260102-030405-2.mcap", "20260102-030405-3.mcap"))
+    # a dangling link on the next name counts as taken (opening it would write where it points)
+    (takes / "20260102-030405-4.mcap").symlink_to(tmp_path / "elsewhere.mcap")
+    assert cli_main(["record", "-c", str(cfg), "--frames", "2"]) == 0
+    assert (takes / "20260102-030405-5.mcap").exists() and not (tmp_path / "elsewhere.mcap").exists()
 
 
 @pytest.mark.parametrize("where", ["under_a_file", "a_file"])
