@@ -252,11 +252,6 @@ class Refiner:
         self.prior = prior or PosePrior()
         self.w_2d, self.w_3d, self.w_pose = float(w_2d), float(w_3d), float(w_pose)
         self.w_shape = float(w_shape)
-        # the temporal weight of each pose parameter (a number: the same for all; the
-        # streaming fitter weighs the ankles and feet more: streaming.temporal_weights)
-        self.w_temporal = np.broadcast_to(np.asarray(w_temporal, dtype=np.float64), (_NT,)).copy()
-        if not (np.isfinite(self.w_temporal).all() and (self.w_temporal >= 0).all()):
-            raise ValueError(f"w_temporal must be finite and >= 0, got {w_temporal!r}")
         self.fit_shape = bool(fit_shape)
         self.nb = self.kin.n_betas
         nb = self.nb if self.fit_shape else 0
@@ -276,7 +271,9 @@ class Refiner:
         if self.fit_shape and self.w_shape > 0:
             dg[self._sl_beta] += self.w_shape
         self._diag = dg
-        self._set_w_temporal(self.w_temporal)
+        # the temporal weight of each pose parameter (a number: the same for all; the
+        # streaming fitter weighs the ankles and feet more: streaming.temporal_weights)
+        self.set_w_temporal(w_temporal)
         self._shape_cache: tuple[bytes, object] | None = None
         self._no_beta = np.zeros((0, 3, self.nb))
         self._ib = np.arange(_NT, _NT + nb)
@@ -334,13 +331,10 @@ class Refiner:
     def set_w_temporal(self, w) -> None:
         """A new temporal weight (a number, or one per pose parameter (72,)) for the frames
         solved from now on (the streaming fitter scales its weights by the fit's residual)."""
-        w = np.broadcast_to(np.asarray(w, dtype=np.float64), (_NT,))
-        if not (np.isfinite(w).all() and (w >= 0).all()):
+        wt = np.broadcast_to(np.asarray(w, dtype=np.float64), (_NT,)).copy()
+        if not (np.isfinite(wt).all() and (wt >= 0).all()):
             raise ValueError(f"w_temporal must be finite and >= 0, got {w!r}")
-        self._set_w_temporal(w)
-
-    def _set_w_temporal(self, w: np.ndarray) -> None:
-        self.w_temporal = np.array(w, dtype=np.float64)
+        self.w_temporal = wt
         self._temporal = bool(self.w_temporal.any())
         self._diag_t = self._diag.copy()  # H's constant diagonal with the temporal term
         self._diag_t[:_NT] += self.w_temporal

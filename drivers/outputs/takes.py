@@ -28,9 +28,9 @@ _warned_lock = threading.Lock()
 def take_path(path: Path, reserve: str = "", self_reserved: Path | None = None, warn: bool = True) -> Path:
     """``path`` when it is free, else the first free ``<stem>-<n><suffix>`` (n >= 2). Free:
     nothing there (not even a dangling link), nor (with ``reserve``) at the name + ``reserve``
-    (a take being written), unless that is ``self_reserved`` (the caller's own). The move is logged, as a warning the
-    first time for ``path`` in this process, else (and with ``warn`` False: expected, a
-    rotation's next take) at info."""
+    (a take being written), unless that is ``self_reserved`` (the caller's own). The move is
+    logged, as a warning the first time for ``path`` in this process, else (and with ``warn``
+    False: expected, a rotation's next take) at info."""
 
     def taken(p: Path) -> bool:
         if p.exists() or p.is_symlink():  # (a dangling link: opening it would write where it points)
